@@ -1,0 +1,650 @@
+"""Estimators of the source and the robot poses (DESIGN §3).
+
+Two estimators with one interface, so the planner, the Monte Carlo harness and the
+service can swap them:
+
+* :class:`GraphEstimator` — the service's estimator: a GTSAM factor graph of robot poses
+  (``Pose2``) and the source (``Point2``), solved incrementally with iSAM2 inside a
+  fixed-lag window (``IncrementalFixedLagSmoother``) that keeps the source forever and
+  marginalises poses older than ``lag`` updates, so one update costs the same at step 100
+  and step 10 000 (``benchmarks/estimator.py``).
+* :class:`PseudoLinearEstimator` — the paper's implicit regression (eq. 12) on the
+  dead-reckoned positions, with the first-order covariance ``U U^T`` (eq. 10).
+
+Both are fed the same way::
+
+    est.add_vehicle(1, start_pose)          # (x, y, theta), world frame
+    est.add_odometry(1, displacement, heading)   # one motion step, world frame
+    est.add_bearing(1, azimuth, frame="world")   # at the vehicle's latest pose
+    snap = est.update()                     # -> EstimateSnapshot
+
+Observability: the source variable enters the graph only once the bearings constrain it
+(at least two bearings from distinct positions, enough angular spread, and a pseudo-linear
+estimate whose relative range uncertainty is below ``entry_rel_range_std``). Until then
+the snapshot carries the pseudo-linear estimate, ``observable=False`` and the reason.
+The source is initialised in closed form (pseudo-linear least squares). A GTSAM
+indeterminant-system error is caught, the graph is rolled back to its last good state,
+and the snapshot reports which variable was unconstrained; nothing is raised for a valid
+measurement sequence. Invalid input raises :class:`robustloc.errors.InputError` and
+changes nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from robustloc.errors import EstimationError, InputError, ObservabilityError
+from robustloc.graphs.criteria import angular_spread, pseudo_linear_estimate, uncertainty_covariance
+from robustloc.graphs.factors import azimuth_factor, body_bearing_factor, odometry_factor
+from robustloc.graphs.models import MotionNoise, check_angle, check_point, wrap_angle
+
+log = logging.getLogger(__name__)
+
+SOURCE_KEY = gtsam.symbol("s", 0)
+_VEHICLE_SHIFT = 32
+
+
+def pose_key(vehicle: int, index: int) -> int:
+    """GTSAM key of pose ``index`` of ``vehicle`` (symbol 'x', vehicle in the high bits)."""
+    return gtsam.symbol("x", (vehicle << _VEHICLE_SHIFT) | index)
+
+
+def describe_key(key: int) -> str:
+    """Human name of a key: ``source`` or ``pose v1#12``."""
+    if key == SOURCE_KEY:
+        return "source"
+    sym = gtsam.Symbol(key)
+    idx = sym.index()
+    if chr(sym.chr()) == "x":
+        return f"pose v{idx >> _VEHICLE_SHIFT}#{idx & ((1 << _VEHICLE_SHIFT) - 1)}"
+    return str(sym)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Noise model and policy of an estimator.
+
+    bearing_std: default bearing std, rad (bound/sqrt(3) for a uniform error).
+    motion: motion-noise model of one step (eq. 11).
+    heading_std: std of the heading measured after each step, rad (default: motion's).
+    start_position_std / start_heading_std: prior on each vehicle's first pose (m, rad).
+    lag: fixed-lag window, in updates; poses older than this are marginalised.
+    entry_rel_range_std: the source enters the graph when the pseudo-linear estimate's
+        largest std / range is below this.
+    min_spread: minimum angular spread of the bearing lines before entry, rad.
+    relinearize_threshold: iSAM2 relinearisation threshold.
+    source_prior_scale: when the source enters, a diffuse Gaussian prior centred on the
+        pseudo-linear initial estimate with std ``source_prior_scale x`` its range is added
+        (0 disables it). It keeps the system determinate while the range is still weakly
+        observed (Gauss-Newton otherwise runs the source off to infinity); its pull on a
+        converged estimate is negligible (information 1/(10 rho)^2 against the bearings').
+    optimizer: iSAM2 step, "gauss-newton" (default: the entry check hands it a
+        well-conditioned start) or "dogleg" (trust region; evaluates the nonlinear error of
+        the whole window each update, several times slower in Python factors).
+    """
+
+    bearing_std: float = math.radians(10.0) / math.sqrt(3.0)
+    motion: MotionNoise = field(default_factory=MotionNoise)
+    heading_std: float | None = None
+    start_position_std: float = 1e-6
+    start_heading_std: float = math.radians(1.0)
+    lag: int = 50
+    entry_rel_range_std: float = 0.5
+    min_spread: float = math.radians(2.0)
+    relinearize_threshold: float = 1e-3
+    optimizer: str = "gauss-newton"
+    source_prior_scale: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("bearing_std", "start_position_std", "start_heading_std", "entry_rel_range_std",
+                     "relinearize_threshold"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"EstimatorConfig.{name} must be a finite positive number, got {v!r}")
+        if self.heading_std is not None and not (math.isfinite(self.heading_std) and self.heading_std > 0):
+            raise InputError(f"EstimatorConfig.heading_std must be positive, got {self.heading_std!r}")
+        if not (isinstance(self.lag, int) and self.lag >= 2):
+            raise InputError(f"EstimatorConfig.lag must be an integer >= 2, got {self.lag!r}")
+        if not (math.isfinite(self.source_prior_scale) and self.source_prior_scale >= 0):
+            raise InputError(f"EstimatorConfig.source_prior_scale must be >= 0, got {self.source_prior_scale!r}")
+        if self.optimizer not in ("gauss-newton", "dogleg"):
+            raise InputError(f"EstimatorConfig.optimizer must be 'gauss-newton' or 'dogleg', got {self.optimizer!r}")
+        if not (math.isfinite(self.min_spread) and 0 <= self.min_spread < math.pi):
+            raise InputError(f"EstimatorConfig.min_spread must be in [0, pi), got {self.min_spread!r}")
+
+    @property
+    def odometry_heading_std(self) -> float:
+        return self.heading_std if self.heading_std is not None else max(self.motion.heading_std, 1e-6)
+
+
+@dataclass(frozen=True)
+class BearingRecord:
+    """One accepted bearing: ``azimuth`` in its ``frame``; ``world_azimuth`` at acceptance."""
+
+    vehicle: int
+    pose_index: int
+    azimuth: float
+    frame: str
+    sigma: float
+
+
+@dataclass(frozen=True)
+class EstimateSnapshot:
+    """What an update produced. Source fields are None before any estimate exists.
+
+    source: (2,) m, world; source_cov: (2, 2) m^2; poses: vehicle -> (x, y, theta);
+    observable: the source is in the graph; reason: why not, or "".
+    """
+
+    step: int
+    source: np.ndarray | None
+    source_cov: np.ndarray | None
+    poses: dict[int, tuple[float, float, float]]
+    observable: bool
+    reason: str
+    bearings: int
+    update_ms: float
+    failure: str = ""
+
+
+class _VehicleTrack:
+    def __init__(self, start: np.ndarray) -> None:
+        self.poses = [start]          # latest estimate of each pose (x, y, theta)
+        self.dead_reckoned = [start[:2].copy()]
+        self.steps: list[tuple[np.ndarray, float]] = []  # (displacement, heading) per step
+
+    @property
+    def last(self) -> int:
+        return len(self.poses) - 1
+
+
+class _EstimatorBase:
+    """Records shared by both estimators: vehicles, odometry, bearings; input checks."""
+
+    def __init__(self, config: EstimatorConfig | None = None) -> None:
+        self.config = config or EstimatorConfig()
+        self.tracks: dict[int, _VehicleTrack] = {}
+        self.bearings: list[BearingRecord] = []
+        self.step = 0
+
+    # -- input ---------------------------------------------------------------------------
+    def add_vehicle(self, vehicle: int, start_pose) -> None:
+        """Register ``vehicle`` at ``start_pose = (x, y, theta)`` (m, m, rad; world frame)."""
+        if not isinstance(vehicle, int) or isinstance(vehicle, bool) or not 0 <= vehicle < 2**20:
+            raise InputError(f"vehicle id must be an integer in [0, 2^20), got {vehicle!r}")
+        if vehicle in self.tracks:
+            raise InputError(f"vehicle {vehicle} is already registered")
+        p = np.asarray(start_pose, dtype=float).reshape(-1)
+        if p.shape == (2,):
+            p = np.r_[p, 0.0]
+        xy = check_point(p[:2], "start position")
+        th = check_angle(p[2], "start heading")
+        self.tracks[vehicle] = _VehicleTrack(np.r_[xy, th])
+        self._on_vehicle(vehicle)
+
+    def _track(self, vehicle: int) -> _VehicleTrack:
+        try:
+            return self.tracks[vehicle]
+        except KeyError:
+            raise InputError(f"unknown vehicle {vehicle!r}; add_vehicle() it first") from None
+
+    def add_odometry(self, vehicle: int, displacement, heading: float | None = None) -> int:
+        """One motion step of ``vehicle``: world-frame ``displacement`` (m) and heading after it.
+
+        ``heading`` defaults to the direction of the displacement (eq. 11). Returns the new
+        pose index. A zero-length or non-finite step raises InputError.
+        """
+        tr = self._track(vehicle)
+        d = check_point(displacement, "displacement")
+        r = float(np.hypot(*d))
+        if r < 1e-9:
+            raise InputError(f"zero-length step for vehicle {vehicle}: {r:.3g} m")
+        h = math.atan2(d[1], d[0]) if heading is None else check_angle(heading, "heading")
+        tr.steps.append((d, h))
+        tr.dead_reckoned.append(tr.dead_reckoned[-1] + d)
+        prev = tr.poses[-1]
+        tr.poses.append(np.r_[prev[:2] + d, h])
+        self._on_odometry(vehicle, tr.last, d, h)
+        return tr.last
+
+    def add_bearing(self, vehicle: int, azimuth: float, *, frame: str = "world", sigma: float | None = None,
+                    pose_index: int | None = None) -> BearingRecord:
+        """A bearing (rad) taken at pose ``pose_index`` (default: latest) of ``vehicle``.
+
+        ``frame``: "world" (azimuth from +x toward +y) or "body" (from the robot's heading).
+        A bearing identical to one already at that pose is refused as a duplicate.
+        """
+        tr = self._track(vehicle)
+        a = check_angle(azimuth, "azimuth")
+        if frame not in ("world", "body"):
+            raise InputError(f"bearing frame must be 'world' or 'body', got {frame!r}")
+        s = self.config.bearing_std if sigma is None else float(sigma)
+        if not (math.isfinite(s) and 0.0 < s < math.pi):
+            raise InputError(f"bearing sigma must be in (0, pi) rad, got {sigma!r}")
+        k = tr.last if pose_index is None else pose_index
+        if not isinstance(k, int) or not 0 <= k <= tr.last:
+            raise InputError(f"pose index {pose_index!r} out of range for vehicle {vehicle} (0..{tr.last})")
+        rec = BearingRecord(vehicle, k, a, frame, s)
+        if any(b.vehicle == vehicle and b.pose_index == k and b.azimuth == a and b.frame == frame
+               for b in self.bearings[-64:]):
+            raise InputError(f"duplicate bearing {a:.6f} rad at pose {k} of vehicle {vehicle}")
+        self._on_bearing(rec)
+        self.bearings.append(rec)
+        return rec
+
+    # -- helpers -------------------------------------------------------------------------
+    def world_azimuth(self, rec: BearingRecord) -> float:
+        if rec.frame == "world":
+            return rec.azimuth
+        return wrap_angle(rec.azimuth + self.tracks[rec.vehicle].poses[rec.pose_index][2])
+
+    def bearing_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (K, 2) of every bearing (latest estimates) and world azimuths (K,)."""
+        if not self.bearings:
+            return np.zeros((0, 2)), np.zeros(0)
+        u = np.array([self.tracks[b.vehicle].poses[b.pose_index][:2] for b in self.bearings])
+        m = np.array([self.world_azimuth(b) for b in self.bearings])
+        return u, m
+
+    def pose(self, vehicle: int) -> np.ndarray:
+        """Latest pose estimate (x, y, theta) of ``vehicle``."""
+        return self._track(vehicle).poses[-1].copy()
+
+    def observability(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+        """Pseudo-linear estimate, its first-order covariance, and "" or why it is not usable."""
+        u, m = self.bearing_arrays()
+        if len(m) < 2:
+            return None, None, f"need two bearings, have {len(m)}"
+        if np.max(np.linalg.norm(u - u[0], axis=1)) < 1e-9:
+            return None, None, f"no baseline: all {len(m)} bearings from one position"
+        spread = angular_spread(m)
+        if spread < self.config.min_spread:
+            return None, None, (f"bearing spread {math.degrees(spread):.2f} deg < "
+                                f"{math.degrees(self.config.min_spread):.2f} deg")
+        try:
+            x = pseudo_linear_estimate(u, m)
+        except ObservabilityError as exc:
+            return None, None, str(exc)
+        ahead = np.sum((x - u) * np.stack([np.cos(m), np.sin(m)], axis=1), axis=1) > 0
+        if ahead.mean() < 0.5:
+            return x, None, "estimate lies behind the bearings"
+        sigmas = np.array([b.sigma for b in self.bearings])
+        cov = uncertainty_covariance(x, u, m, self.config.motion, float(np.sqrt(np.mean(sigmas**2))))
+        rng = float(np.linalg.norm(x - u[-1]))
+        rel = math.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0)) / max(rng, 1e-12)
+        if not math.isfinite(rel) or rel > self.config.entry_rel_range_std:
+            return x, cov, (f"range not yet resolved: std/range {rel:.2f} > "
+                            f"{self.config.entry_rel_range_std:.2f}")
+        return x, cov, ""
+
+    # -- hooks ---------------------------------------------------------------------------
+    def _on_vehicle(self, vehicle: int) -> None: ...
+    def _on_odometry(self, vehicle: int, index: int, d: np.ndarray, heading: float) -> None: ...
+    def _on_bearing(self, rec: BearingRecord) -> None: ...
+
+
+class PseudoLinearEstimator(_EstimatorBase):
+    """The paper's implicit regression (eq. 12) on dead-reckoned positions.
+
+    The estimate is the pseudo-linear least-squares solution, its covariance the
+    first-order ``U U^T`` (eq. 10) with random-walk position errors.
+    """
+
+    name = "implicit"
+
+    def update(self) -> EstimateSnapshot:
+        t0 = time.perf_counter()
+        self.step += 1
+        x, cov, reason = self.observability()
+        if x is not None and cov is None:
+            u, m = self.bearing_arrays()
+            sig = float(np.sqrt(np.mean([b.sigma**2 for b in self.bearings])))
+            cov = uncertainty_covariance(x, u, m, self.config.motion, sig)
+        poses = {v: tuple(float(c) for c in tr.poses[-1]) for v, tr in self.tracks.items()}
+        return EstimateSnapshot(self.step, x, cov, poses, reason == "", reason, len(self.bearings),
+                                1e3 * (time.perf_counter() - t0))
+
+    def joint_covariance(self, vehicle: int) -> np.ndarray | None:
+        """(4, 4) covariance of (u_K, s): dead-reckoning random walk and U U^T, uncorrelated."""
+        x, cov, _ = self.observability()
+        if cov is None:
+            return None
+        tr = self._track(vehicle)
+        q = np.zeros((2, 2))
+        for d, h in tr.steps:
+            q += self.config.motion.step_covariance(math.atan2(d[1], d[0]), float(np.hypot(*d)))
+        j = np.zeros((4, 4))
+        j[:2, :2] = q
+        j[2:, 2:] = cov
+        return j
+
+
+class GraphEstimator(_EstimatorBase):
+    """iSAM2 fixed-lag factor graph of robot poses and the source.
+
+    Window: poses younger than ``lag`` updates are variables of an
+    ``IncrementalFixedLagSmoother``; the source is re-stamped every update so it never
+    leaves. Before a pose leaves the window its bearing factors are *archived*: removed
+    from the window and folded into one vectorised unary factor on the source that keeps
+    the pose at its estimate and adds the pose's marginal uncertainty to the bearing noise
+    (``sigma_eff^2 = sigma^2 + g^T Sigma_u g``). The marginalised poses then carry only
+    odometry (linear in the translations), so marginalisation bakes in no stale
+    linearisation of the bearings, and every archived bearing stays exact and
+    relinearisable in the source. Per-update cost is flat in the number of poses.
+    """
+
+    name = "graph"
+
+    def __init__(self, config: EstimatorConfig | None = None) -> None:
+        super().__init__(config)
+        self._smoother = self._new_smoother()
+        self._tick = 0.0
+        self._pending: list[tuple[object, tuple]] = []   # (factor, tag) not yet committed
+        self._values = gtsam.Values()                    # pending initial values
+        self._pending_bearings: list[BearingRecord] = []  # before the source enters
+        self._entered = False
+        self._pose_tick: dict[int, float] = {}            # keys in the window -> insertion tick
+        self._window: dict[int, list[tuple[BearingRecord, int]]] = {}  # pose key -> (rec, factor index)
+        self._archive_u: list[np.ndarray] = []
+        self._archive_m: list[float] = []
+        self._archive_sigma: list[float] = []
+        self._archive_index: int | None = None
+        self._source: np.ndarray | None = None
+        self._source_cov: np.ndarray | None = None
+        self.last_failure = ""
+        self.failures = 0
+
+    def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self.config.relinearize_threshold)
+        p.relinearizeSkip = 1
+        if self.config.optimizer == "dogleg":
+            p.setOptimizationParams(gtsam.ISAM2DoglegParams())
+        return gtsam.IncrementalFixedLagSmoother(float(self.config.lag), p)
+
+    # -- factor construction -------------------------------------------------------------
+    def _on_vehicle(self, vehicle: int) -> None:
+        start = self.tracks[vehicle].poses[0]
+        key = pose_key(vehicle, 0)
+        c = self.config
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.start_position_std, c.start_position_std,
+                                                            c.start_heading_std]))
+        self._pending.append((gtsam.PriorFactorPose2(key, gtsam.Pose2(*start), noise), ("prior",)))
+        self._values.insert(key, gtsam.Pose2(*start))
+
+    def _on_odometry(self, vehicle: int, index: int, d: np.ndarray, heading: float) -> None:
+        a, b = pose_key(vehicle, index - 1), pose_key(vehicle, index)
+        f = odometry_factor(a, b, d, heading, self.config.motion, self.config.odometry_heading_std)
+        self._pending.append((f, ("odometry",)))
+        self._values.insert(b, gtsam.Pose2(*self.tracks[vehicle].poses[index]))
+
+    def _bearing_factor(self, rec: BearingRecord):
+        key = pose_key(rec.vehicle, rec.pose_index)
+        if rec.frame == "world":
+            return azimuth_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma)
+        return body_bearing_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma)
+
+    def _on_bearing(self, rec: BearingRecord) -> None:
+        if not self._entered:
+            self._pending_bearings.append(rec)
+            return
+        key = pose_key(rec.vehicle, rec.pose_index)
+        if key in self._pose_tick or self._values.exists(key):
+            self._pending.append((self._bearing_factor(rec), ("bearing", rec)))
+        else:  # its pose already left the window: straight into the archive
+            self._archive_record(rec, None)
+            self._pending.append((None, ("archive",)))
+
+    # -- archive -------------------------------------------------------------------------
+    def _archive_record(self, rec: BearingRecord, pose_cov: np.ndarray | None) -> None:
+        pose = self.tracks[rec.vehicle].poses[rec.pose_index]
+        m = self.world_azimuth(rec)
+        var = rec.sigma**2
+        if rec.frame == "body":
+            var += self.config.odometry_heading_std**2
+        if pose_cov is not None and self._source is not None:
+            from robustloc.graphs.models import azimuth_gradient
+            g = azimuth_gradient(self._source, pose[:2])
+            c, s = math.cos(pose[2]), math.sin(pose[2])
+            r = np.array([[c, -s], [s, c]])
+            var += float(g @ (r @ pose_cov[:2, :2] @ r.T) @ g)
+        self._archive_u.append(np.asarray(pose[:2], dtype=float).copy())
+        self._archive_m.append(float(m))
+        self._archive_sigma.append(math.sqrt(var))
+
+    def _archive_factor(self) -> gtsam.CustomFactor:
+        u = np.array(self._archive_u)
+        m = np.array(self._archive_m)
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(self._archive_sigma))
+
+        def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
+            src = values.atPoint2(SOURCE_KEY)
+            d = src - u
+            e = np.arctan2(d[:, 1], d[:, 0]) - m
+            e = e - 2.0 * np.pi * np.floor((e + np.pi) / (2.0 * np.pi))
+            if jacobians is not None:
+                rho2 = np.sum(d * d, axis=1)
+                jacobians[0] = np.stack([-d[:, 1], d[:, 0]], axis=1) / rho2[:, None]
+            return e
+
+        return gtsam.CustomFactor(noise, [SOURCE_KEY], error)
+
+    def _archive_leaving(self, removals: list[int]) -> bool:
+        """Move bearings of poses about to leave the window into the archive."""
+        horizon = self._tick - self.config.lag + 1.0
+        leaving = [k for k, t in self._pose_tick.items() if t <= horizon]
+        changed = False
+        for key in leaving:
+            entries = self._window.pop(key, [])
+            if entries:
+                try:
+                    cov = np.asarray(self._smoother.marginalCovariance(key))
+                except RuntimeError:
+                    cov = None
+                for rec, idx in entries:
+                    self._archive_record(rec, cov)
+                    removals.append(idx)
+                changed = True
+            del self._pose_tick[key]
+        return changed
+
+    # -- update --------------------------------------------------------------------------
+    def update(self) -> EstimateSnapshot:
+        """Flush pending factors into iSAM2 and return the new estimate."""
+        t0 = time.perf_counter()
+        self.step += 1
+        self._tick += 1.0
+        reason = failure = ""
+        entering = False
+        if not self._entered:
+            x, _cov, reason = self.observability()
+            if reason == "" and x is not None:
+                entering = True
+        try:
+            self._commit(entering, x if entering else None)
+        except EstimationError as exc:
+            failure = str(exc)
+            self.failures += 1
+            self.last_failure = failure
+            log.warning("estimator update failed, rolled back: %s", failure)
+            self._rollback()
+            reason = failure
+        return self._snapshot(reason, failure, 1e3 * (time.perf_counter() - t0))
+
+    def _commit(self, entering: bool, initial: np.ndarray | None) -> None:
+        graph = gtsam.NonlinearFactorGraph()
+        tags: list[tuple] = []
+        removals: list[int] = []
+        stamps: dict[int, float] = {k: self._tick for k in self._values.keys()}
+        values = gtsam.Values(self._values)
+        archive_changed = any(tag[0] == "archive" for _f, tag in self._pending)
+        for f, tag in self._pending:
+            if f is not None:
+                graph.add(f)
+                tags.append(tag)
+        if entering:
+            x0 = np.asarray(initial, dtype=float)
+            values.insert(SOURCE_KEY, x0)
+            if self.config.source_prior_scale > 0:
+                rho = min(float(np.linalg.norm(x0 - tr.poses[-1][:2])) for tr in self.tracks.values())
+                sigma = self.config.source_prior_scale * max(rho, 1e-9)
+                graph.add(gtsam.PriorFactorPoint2(SOURCE_KEY, x0, gtsam.noiseModel.Isotropic.Sigma(2, sigma)))
+                tags.append(("source-prior",))
+            for rec in self._pending_bearings:
+                key = pose_key(rec.vehicle, rec.pose_index)
+                if key in self._pose_tick or self._values.exists(key):
+                    graph.add(self._bearing_factor(rec))
+                    tags.append(("bearing", rec))
+                else:
+                    self._archive_record(rec, None)
+                    archive_changed = True
+        if self._entered or entering:
+            stamps[SOURCE_KEY] = self._tick
+            archive_changed |= self._archive_leaving(removals)
+            if archive_changed and self._archive_u:
+                if self._archive_index is not None:
+                    removals.append(self._archive_index)
+                graph.add(self._archive_factor())
+                tags.append(("archive",))
+        try:
+            self._smoother.update(graph, values, stamps, removals)
+            result = self._smoother.getISAM2Result()
+            indices = list(result.getNewFactorsIndices())
+        except RuntimeError as exc:
+            msg = str(exc)
+            mt = re.search(r"variable\s+(\d+)", msg)
+            var = describe_key(int(mt.group(1))) if mt else None
+            first = msg.strip().splitlines()[0] if msg.strip() else type(exc).__name__
+            raise EstimationError(f"GTSAM: {first}" + (f" (near {var})" if var else ""), variable=var) from exc
+        # bookkeeping only after GTSAM accepted the update
+        for k in self._values.keys():
+            self._pose_tick[k] = self._tick
+        for tag, idx in zip(tags, indices):
+            if tag[0] == "bearing":
+                rec = tag[1]
+                self._window.setdefault(pose_key(rec.vehicle, rec.pose_index), []).append((rec, idx))
+            elif tag[0] == "archive":
+                self._archive_index = idx
+        self._pending, self._values = [], gtsam.Values()
+        if entering:
+            self._entered = True
+            self._pending_bearings = []
+        self._refresh_estimates()
+        if self._entered:
+            self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
+            self._source_cov = np.asarray(self._smoother.marginalCovariance(SOURCE_KEY), dtype=float).copy()
+
+    def _rollback(self) -> None:
+        """Rebuild a working smoother from the records after GTSAM refused an update.
+
+        Window poses are re-added from their estimates (prior on each vehicle's oldest
+        window pose, then its odometry); archived bearings and committed window bearings
+        are re-added when the source was in; the failed update's bearings are kept in the
+        records (nothing accepted is lost) and go back to the pending list with the source
+        out of the graph, so they re-enter through the observability check.
+        """
+        c = self.config
+        self._smoother = self._new_smoother()
+        self._pending, self._values = [], gtsam.Values()
+        self._window, self._pose_tick = {}, {}
+        self._archive_u, self._archive_m, self._archive_sigma = [], [], []
+        self._archive_index = None
+        self._entered = False
+        self._source = self._source_cov = None
+        self._pending_bearings = list(self.bearings)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        lo = max(0, int(self.config.lag) - 2)
+        for v, tr in self.tracks.items():
+            first = max(0, tr.last - lo)
+            key = pose_key(v, first)
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.start_position_std, c.start_position_std,
+                                                                c.start_heading_std]))
+            graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(*tr.poses[first]), noise))
+            values.insert(key, gtsam.Pose2(*tr.poses[first]))
+            for k in range(first + 1, tr.last + 1):
+                d, h = tr.steps[k - 1]
+                graph.add(odometry_factor(pose_key(v, k - 1), pose_key(v, k), d, h, c.motion,
+                                          c.odometry_heading_std))
+                values.insert(pose_key(v, k), gtsam.Pose2(*tr.poses[k]))
+        stamps = {k: self._tick for k in values.keys()}
+        self._smoother.update(graph, values, stamps)
+        for k in values.keys():
+            self._pose_tick[k] = self._tick
+        self._refresh_estimates(full=True)
+
+    def _refresh_estimates(self, full: bool = False) -> None:
+        """Copy pose estimates out of iSAM2: each vehicle's latest pose every update, and
+        the whole window when ``full`` or when a pose is about to leave it (its final
+        estimate is the one the archive and the planner keep)."""
+        horizon = self._tick - self.config.lag + 2.0
+        for v, tr in self.tracks.items():
+            for k in range(tr.last, -1, -1):
+                key = pose_key(v, k)
+                t = self._pose_tick.get(key)
+                if t is None:
+                    break
+                if full or k == tr.last or t <= horizon:
+                    p = self._smoother.calculateEstimatePose2(key)
+                    tr.poses[k] = np.array([p.x(), p.y(), p.theta()])
+
+    def _snapshot(self, reason: str, failure: str, ms: float) -> EstimateSnapshot:
+        poses = {v: tuple(float(c) for c in tr.poses[-1]) for v, tr in self.tracks.items()}
+        if self._entered and self._source is not None:
+            return EstimateSnapshot(self.step, self._source.copy(), self._source_cov.copy(), poses, True, "",
+                                    len(self.bearings), ms, failure)
+        x, cov, why = self.observability()
+        return EstimateSnapshot(self.step, x, cov, poses, False, reason or why, len(self.bearings), ms, failure)
+
+    # -- queries -------------------------------------------------------------------------
+    @property
+    def observable(self) -> bool:
+        return self._entered
+
+    @property
+    def archived_bearings(self) -> int:
+        return len(self._archive_m)
+
+    def joint_covariance(self, vehicle: int) -> np.ndarray | None:
+        """(4, 4) joint covariance of (u_K, s) in the world frame, from iSAM2.
+
+        ``u_K`` is the translation of the vehicle's latest committed pose; GTSAM's Pose2
+        covariance is in the body tangent frame, so its translation block is rotated into
+        the world frame. None while the source is not in the graph.
+        """
+        if not self._entered:
+            return None
+        tr = self._track(vehicle)
+        key = pose_key(vehicle, tr.last)
+        if key not in self._pose_tick:
+            return None
+        full = self._smoother.getISAM2().jointMarginalCovariance(gtsam.KeyVector([key, SOURCE_KEY])).fullMatrix()
+        th = tr.poses[tr.last][2]
+        c, s = math.cos(th), math.sin(th)
+        t = np.zeros((4, 5))
+        t[:2, :2] = [[c, -s], [s, c]]
+        t[2:, 3:] = np.eye(2)
+        return t @ full @ t.T
+
+    def source_estimate(self) -> np.ndarray:
+        """The source estimate (2,), or ObservabilityError saying why there is none yet."""
+        if not self._entered or self._source is None:
+            _x, _c, why = self.observability()
+            raise ObservabilityError(f"source not yet observable: {why or 'awaiting update()'}")
+        return self._source.copy()
+
+
+def make_estimator(kind: str, config: EstimatorConfig | None = None):
+    """``"graph"`` -> :class:`GraphEstimator`, ``"implicit"`` -> :class:`PseudoLinearEstimator`."""
+    if kind == "graph":
+        return GraphEstimator(config)
+    if kind == "implicit":
+        return PseudoLinearEstimator(config)
+    raise InputError(f"unknown estimator {kind!r}: use 'graph' or 'implicit'")

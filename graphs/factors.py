@@ -1,0 +1,125 @@
+"""GTSAM factors for bearing-only localisation (DESIGN §3).
+
+Variables: robot poses ``Pose2(x, y, theta)`` (world frame, theta = heading from +x
+toward +y) and the source ``Point2`` (numpy array of shape (2,)).
+
+* :func:`azimuth_factor` — world-frame goniometer: ``m = atan2(s_y - t_y, s_x - t_x)``.
+* :func:`body_bearing_factor` — body-frame bearing: GTSAM's ``BearingFactor2D``.
+* :func:`odometry_factor` — one motion step (eq. 11) as a world-frame displacement
+  with the motion model's covariance ``Q(a, r)`` plus the heading after the step.
+
+Residual functions are pure (``*_error``) and fill Jacobians only when asked (STYLE §2);
+the ``CustomFactor`` adapters are one line each.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+
+from robustloc.errors import InputError
+from robustloc.graphs.models import MotionNoise, wrap_angle
+
+
+def _wrap(a: float) -> float:
+    return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
+
+
+def azimuth_error(pose: gtsam.Pose2, source: np.ndarray, measured: float, jacobians: list | None = None) -> np.ndarray:
+    """``wrap(atan2(d_y, d_x) - m)`` with ``d = s - t`` (rad).
+
+    Jacobians (Pose2 tangent = body-frame [dx, dy, dtheta]): ``de/dpose = [-g R, 0]``,
+    ``de/ds = g`` with ``g = [-d_y, d_x] / rho^2``.
+    """
+    t = pose.translation()
+    dx, dy = source[0] - t[0], source[1] - t[1]
+    rho2 = dx * dx + dy * dy
+    err = _wrap(math.atan2(dy, dx) - measured)
+    if jacobians is not None:
+        if rho2 <= 0.0:
+            g = np.zeros(2)
+        else:
+            g = np.array([-dy, dx]) / rho2
+        c, s = math.cos(pose.theta()), math.sin(pose.theta())
+        gr = np.array([-(g[0] * c + g[1] * s), -(-g[0] * s + g[1] * c)])
+        jacobians[0] = np.array([[gr[0], gr[1], 0.0]])
+        jacobians[1] = g.reshape(1, 2)
+    return np.array([err])
+
+
+def odometry_error(pose_a: gtsam.Pose2, pose_b: gtsam.Pose2, displacement: np.ndarray, heading: float,
+                   jacobians: list | None = None) -> np.ndarray:
+    """``[t_b - t_a - d, wrap(theta_b - heading)]`` (m, m, rad), world frame.
+
+    Jacobians: ``de/dpose_a = [[-R_a, 0], [0, 0]]``, ``de/dpose_b = [[R_b, 0], [0, 1]]``.
+    """
+    ta, tb = pose_a.translation(), pose_b.translation()
+    err = np.array([tb[0] - ta[0] - displacement[0], tb[1] - ta[1] - displacement[1],
+                    _wrap(pose_b.theta() - heading)])
+    if jacobians is not None:
+        ha = np.zeros((3, 3))
+        ha[:2, :2] = -pose_a.rotation().matrix()
+        hb = np.zeros((3, 3))
+        hb[:2, :2] = pose_b.rotation().matrix()
+        hb[2, 2] = 1.0
+        jacobians[0] = ha
+        jacobians[1] = hb
+    return err
+
+
+def azimuth_factor(pose_key: int, source_key: int, measured: float, sigma: float) -> gtsam.CustomFactor:
+    """World-frame azimuth ``measured`` (rad) of the source from the pose, std ``sigma`` (rad)."""
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
+    m = float(measured)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
+        keys = this.keys()
+        return azimuth_error(values.atPose2(keys[0]), values.atPoint2(keys[1]), m, jacobians)
+
+    return gtsam.CustomFactor(noise, [pose_key, source_key], error)
+
+
+def body_bearing_factor(pose_key: int, source_key: int, measured: float, sigma: float) -> gtsam.BearingFactor2D:
+    """Body-frame bearing (rad, from the robot's heading toward its right = +y side)."""
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
+    return gtsam.BearingFactor2D(pose_key, source_key, gtsam.Rot2(float(measured)), noise)
+
+
+def odometry_covariance(motion: MotionNoise, displacement: np.ndarray, heading_std: float) -> np.ndarray:
+    """3x3 covariance of :func:`odometry_error`: ``blkdiag(Q(a, r), heading_std^2)``."""
+    r = float(np.hypot(displacement[0], displacement[1]))
+    a = math.atan2(displacement[1], displacement[0])
+    cov = np.zeros((3, 3))
+    cov[:2, :2] = motion.step_covariance(a, r)
+    cov[2, 2] = heading_std**2
+    return cov
+
+
+def odometry_factor(key_a: int, key_b: int, displacement, heading: float, motion: MotionNoise,
+                    heading_std: float, min_step: float = 1e-9) -> gtsam.CustomFactor:
+    """Motion step ``u_b = u_a + d`` (eq. 11) with covariance from the motion model.
+
+    ``displacement``: world-frame (north, east) metres; ``heading``: robot heading after
+    the step (rad); ``heading_std``: std of that heading (rad). A step shorter than
+    ``min_step`` has no direction and is refused (the motion covariance is singular).
+    """
+    d = np.asarray(displacement, dtype=float).reshape(2)
+    r = float(np.hypot(d[0], d[1]))
+    if not (np.all(np.isfinite(d)) and math.isfinite(heading)):
+        raise InputError(f"odometry step must be finite, got d={d.tolist()}, heading={heading!r}")
+    if r < min_step:
+        raise InputError(f"zero-length odometry step ({r:.3g} m < {min_step:.3g} m): no motion to add")
+    cov = odometry_covariance(motion, d, heading_std)
+    # a perfect motion model (zero noise) still needs an invertible covariance
+    floor = (1e-9 * max(r, 1e-6)) ** 2
+    cov[np.diag_indices(3)] = np.maximum(np.diag(cov), floor)
+    noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+    h = float(wrap_angle(heading))
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
+        keys = this.keys()
+        return odometry_error(values.atPose2(keys[0]), values.atPose2(keys[1]), d, h, jacobians)
+
+    return gtsam.CustomFactor(noise, [key_a, key_b], error)

@@ -1,0 +1,109 @@
+"""TrapGuard: keeps greedy uncertainty-aware criteria out of the known trap (DESIGN §4).
+
+The trap: a greedy uncertainty/posterior criterion evaluated at a poor early estimate
+prefers to close in on the estimate (the bearing error's effect ``rho sigma_m`` shrinks with
+the range), so it drives the robot along the line of sight -- where bearings carry no range
+information and the estimate never improves -- or parks it next to a wrong estimate.
+
+The guard has three parts, each switched off by setting its parameter to 0:
+
+1. **warm-up** -- while fewer than ``warmup_steps`` bearings exist, or their angular spread
+   (as lines) is below ``min_spread_deg``, or the source's standard deviation (sqrt of the
+   largest eigenvalue of its covariance) exceeds ``max_relative_sigma`` times the range to
+   the estimate, a non-identification criterion is replaced by ``warmup_criterion``
+   (identification-d: maximise the bearings' geometric diversity, which needs no
+   trustworthy range).
+2. **line-of-sight exclusion** -- candidate headings within +-``los_exclusion_deg`` of the
+   line of sight toward or away from the estimate are excluded.
+3. **standoff** -- a candidate must not end closer to the estimate than
+   ``max(standoff_sigmas * sigma_max, min_standoff_steps * r)``, unless it does not reduce
+   the current range (so a robot already inside the radius can always leave it).
+
+Distances scale with the scenario: the standoff floor is in units of the step r, the
+sigma thresholds in units of the estimated range. :meth:`TrapGuard.off` disables all of it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from robustloc.errors import InputError
+
+
+@dataclass(frozen=True)
+class TrapGuard:
+    """Configuration of the greedy-trap guard (module docstring). Angles in degrees."""
+
+    enabled: bool = True
+    warmup_steps: int = 10
+    min_spread_deg: float = 10.0
+    max_relative_sigma: float = 0.2
+    warmup_criterion: str = "identification-d"
+    los_exclusion_deg: float = 20.0
+    standoff_sigmas: float = 3.0
+    min_standoff_steps: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.warmup_steps, int) or isinstance(self.warmup_steps, bool) or self.warmup_steps < 0:
+            raise InputError(f"TrapGuard.warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
+        for name, upper in (("min_spread_deg", 180.0), ("max_relative_sigma", math.inf),
+                            ("los_exclusion_deg", 89.0), ("standoff_sigmas", math.inf),
+                            ("min_standoff_steps", math.inf)):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not 0.0 <= v <= upper:
+                raise InputError(f"TrapGuard.{name} must be a finite number in [0, {upper}], got {v!r}")
+        # imported here to avoid a cycle (criteria <- guard <- planner)
+        from robustloc.graphs.criteria import parse_criterion
+        if parse_criterion(self.warmup_criterion).family != "identification":
+            raise InputError("TrapGuard.warmup_criterion must be an identification criterion")
+
+    @classmethod
+    def off(cls) -> "TrapGuard":
+        """A guard that does nothing (the plain greedy planner)."""
+        return cls(enabled=False)
+
+    def in_warmup(self, n_bearings: int, spread: float, sigma_max: float, range_to_estimate: float) -> str | None:
+        """Reason string when the estimate is not yet trustworthy, else None.
+
+        spread: rad (lines); sigma_max: m; range_to_estimate: m.
+        """
+        if not self.enabled:
+            return None
+        if n_bearings < self.warmup_steps:
+            return f"{n_bearings} < {self.warmup_steps} bearings"
+        if spread < math.radians(self.min_spread_deg):
+            return f"bearing spread {math.degrees(spread):.1f} < {self.min_spread_deg} deg"
+        if self.max_relative_sigma > 0 and not sigma_max <= self.max_relative_sigma * range_to_estimate:
+            return f"source sigma {sigma_max:.3g} m > {self.max_relative_sigma} x range {range_to_estimate:.3g} m"
+        return None
+
+    def standoff(self, sigma_max: float, step: float) -> float:
+        """Standoff radius around the estimate, m."""
+        if not self.enabled:
+            return 0.0
+        s = self.standoff_sigmas * sigma_max if math.isfinite(sigma_max) else math.inf
+        return max(s, self.min_standoff_steps * step)
+
+    def feasible(self, headings, current, source, step: float, sigma_max: float) -> np.ndarray:
+        """Boolean mask over ``headings`` (rad, world) of candidates the guard allows."""
+        a = np.asarray(headings, dtype=float)
+        ok = np.ones(a.shape, dtype=bool)
+        if not self.enabled:
+            return ok
+        d = np.asarray(source, dtype=float) - np.asarray(current, dtype=float)
+        rng_now = math.hypot(d[0], d[1])
+        if self.los_exclusion_deg > 0 and rng_now > 0:
+            los = math.atan2(d[1], d[0])
+            # distance of a candidate from the line (both senses): |sin| small <=> near LOS
+            off = np.abs(np.sin(a - los))
+            ok &= off >= math.sin(math.radians(self.los_exclusion_deg)) - 1e-12
+        radius = self.standoff(sigma_max, step)
+        if radius > 0:
+            nx = d[0] - step * np.cos(a)
+            ny = d[1] - step * np.sin(a)
+            rng_next = np.hypot(nx, ny)
+            ok &= (rng_next >= radius) | (rng_next >= rng_now)
+        return ok

@@ -1,0 +1,156 @@
+"""Robot motion and goniometric sensor models (Massein et al. 2016, eqs. 11-13).
+
+Frames (DESIGN §2): world = horizontal plane of MAVLink LOCAL_NED, x north, y east,
+metres. Angles in radians from +x toward +y; ``azimuth = atan2(dy, dx)``.
+
+Everything here is pure numpy and broadcasts over leading axes, so the planner can
+evaluate all candidate headings in one expression.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from robustloc.errors import InputError
+
+SQRT3 = math.sqrt(3.0)
+
+
+def wrap_angle(angle):
+    """Wrap to (-pi, pi]; works on floats and arrays."""
+    a = np.asarray(angle, dtype=float)
+    w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    return float(w) if w.ndim == 0 else w
+
+
+def uniform_std(bound: float) -> float:
+    """Standard deviation of a uniform error on [-bound, +bound]: bound/sqrt(3)."""
+    return float(bound) / SQRT3
+
+
+def motion_step(position, heading, step_length):
+    """Eq. (11): ``u_{k+1} = u_k + r (cos a, sin a)``; heading absolute, world frame."""
+    u = np.asarray(position, dtype=float)
+    a = np.asarray(heading, dtype=float)
+    d = np.stack([np.cos(a), np.sin(a)], axis=-1) * np.asarray(step_length, dtype=float)[..., None]
+    return u + d
+
+
+def azimuth(source, position):
+    """Explicit bearing model: azimuth (rad, world frame) of ``source`` seen from ``position``."""
+    d = np.asarray(source, dtype=float) - np.asarray(position, dtype=float)
+    m = np.arctan2(d[..., 1], d[..., 0])
+    return float(m) if np.ndim(m) == 0 else m
+
+
+def azimuth_gradient(source, position):
+    """``g = dm/ds = [-d_y, d_x] / rho^2`` with ``d = s - u``; ``dm/du = -g``."""
+    d = np.asarray(source, dtype=float) - np.asarray(position, dtype=float)
+    rho2 = np.sum(d * d, axis=-1, keepdims=True)
+    return np.stack([-d[..., 1], d[..., 0]], axis=-1) / rho2
+
+
+def body_bearing(source, pose):
+    """Body-frame bearing of ``source`` from ``pose = (x, y, theta)``, wrapped."""
+    p = np.asarray(pose, dtype=float)
+    return wrap_angle(azimuth(source, p[..., :2]) - p[..., 2])
+
+
+def implicit_residual(source, position, measured_azimuth):
+    """Eq. (12): ``f = [sin m, -cos m] . (x - u)`` (metres; zero for a perfect bearing)."""
+    m = np.asarray(measured_azimuth, dtype=float)
+    d = np.asarray(source, dtype=float) - np.asarray(position, dtype=float)
+    return np.sin(m) * d[..., 0] - np.cos(m) * d[..., 1]
+
+
+def identification_row(measured_azimuth):
+    """Eq. (14): row of ``J_x = df/dx``: ``[sin m, -cos m]``."""
+    m = np.asarray(measured_azimuth, dtype=float)
+    return np.stack([np.sin(m), -np.cos(m)], axis=-1)
+
+
+def implicit_jacobians(source, position, measured_azimuth):
+    """Eq. (13): ``(J_x, J_u, J_m)`` of the implicit residual at one or many steps.
+
+    ``J_x = [sin m, -cos m]``, ``J_u = -J_x``, ``J_m = [cos m, sin m] . (x - u)``
+    (approximately the range rho).
+    """
+    m = np.asarray(measured_azimuth, dtype=float)
+    jx = identification_row(m)
+    d = np.asarray(source, dtype=float) - np.asarray(position, dtype=float)
+    jm = np.cos(m) * d[..., 0] + np.sin(m) * d[..., 1]
+    return jx, -jx, jm
+
+
+@dataclass(frozen=True)
+class MotionNoise:
+    """Bounded-uniform motion errors of one step (paper §3.3).
+
+    ``step_rel_bound``: relative step-length error bound (0.01 = 1 %);
+    ``heading_bound``: absolute heading error bound, rad. Gaussian models use bound/sqrt(3).
+    """
+
+    step_rel_bound: float = 0.01
+    heading_bound: float = math.radians(0.1)
+
+    def __post_init__(self) -> None:
+        for name in ("step_rel_bound", "heading_bound"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise InputError(f"MotionNoise.{name} must be finite and >= 0, got {v!r}")
+
+    @property
+    def step_rel_std(self) -> float:
+        return uniform_std(self.step_rel_bound)
+
+    @property
+    def heading_std(self) -> float:
+        return uniform_std(self.heading_bound)
+
+    def step_covariance(self, heading, step_length):
+        """World-frame covariance ``Q`` of one displacement ``r (cos a, sin a)``.
+
+        ``Q = G diag(sigma_r^2, sigma_a^2) G^T`` with ``G = [[cos a, -r sin a], [sin a, r cos a]]``,
+        ``sigma_r = r * step_rel_std``. Broadcasts over ``heading``; shape ``(..., 2, 2)``.
+        """
+        a = np.asarray(heading, dtype=float)
+        r = np.asarray(step_length, dtype=float) * np.ones_like(a)
+        c, s = np.cos(a), np.sin(a)
+        var_r = (r * self.step_rel_std) ** 2
+        var_t = (r * self.heading_std) ** 2  # transverse: r^2 sigma_a^2
+        q = np.empty(a.shape + (2, 2))
+        q[..., 0, 0] = var_r * c * c + var_t * s * s
+        q[..., 1, 1] = var_r * s * s + var_t * c * c
+        q[..., 0, 1] = q[..., 1, 0] = (var_r - var_t) * c * s
+        return q
+
+    def sample(self, rng: np.random.Generator, heading: float, step_length: float) -> tuple[float, float]:
+        """Draw the true (step length, heading) for a commanded step (bounded uniform)."""
+        r = step_length * (1.0 + rng.uniform(-self.step_rel_bound, self.step_rel_bound))
+        a = heading + rng.uniform(-self.heading_bound, self.heading_bound)
+        return float(r), float(a)
+
+
+def check_point(value, name: str) -> np.ndarray:
+    """Return ``value`` as a finite float array of shape (2,), or raise InputError."""
+    try:
+        p = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name} must be two numbers, got {value!r}") from exc
+    if p.shape != (2,) or not np.all(np.isfinite(p)):
+        raise InputError(f"{name} must be two finite numbers, got {value!r}")
+    return p
+
+
+def check_angle(value, name: str) -> float:
+    """Return ``value`` as a finite float angle wrapped to (-pi, pi], or raise InputError."""
+    try:
+        a = float(value)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name} must be a number (rad), got {value!r}") from exc
+    if not math.isfinite(a) or abs(a) > 1e3:
+        raise InputError(f"{name} must be a finite angle in rad, got {value!r}")
+    return wrap_angle(a)

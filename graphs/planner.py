@@ -1,0 +1,403 @@
+"""Greedy next-heading planner (Massein et al. 2016 §3.2; DESIGN §4).
+
+For each candidate heading alpha (rad, world frame) the robot would move to
+``u_{K+1} = current + r (cos alpha, sin alpha)`` (eq. 11) and take a bearing; the bearing is
+*predicted* at the current estimate s_hat. Each candidate is scored by a criterion of the
+predicted design after that step (:mod:`robustloc.graphs.criteria`) and the best allowed one
+(:class:`~robustloc.graphs.guard.TrapGuard`) is chosen.
+
+Fast path (:func:`candidate_scores`): a new bearing is a rank-one update of a 2x2 (or 4x4)
+block, so after O(K) precomputation per state every candidate is O(1) and all candidates are
+one vectorised numpy expression of plain float arrays:
+
+- identification: ``I' = J^T J + j j^T``, j = [sin m, -cos m] of the predicted azimuth (eq. 14).
+- uncertainty: ``A' = A + j j^T``; ``B' = B + (T j) j^T + j (T j)^T + W' j j^T`` with
+  ``T = sum_i j_i j_i^T S_i`` and ``W' = j^T (S_K + Q(alpha)) j + rho^2 sigma_m^2 + sigma_f^2``;
+  ``Cov' = A'^-1 B' A'^-1`` (eqs. 10, 15; see criteria.uncertainty_covariance).
+- posterior: P = joint covariance of (u_K, s); ``P^- = P + blkdiag(Q(alpha), 0)``;
+  ``h = [-g, g]``, g = azimuth_gradient(s_hat, u_{K+1}); ``S = h P^- h^T + sigma_m^2``;
+  ``c = (P^- h^T)_s``; ``Sigma+ = Sigma - c c^T / S``.
+
+Reference path (:func:`reference_scores`): rebuild J_x / U / the information matrix per
+candidate and use SVD / pinv / inverses. Tests prove the two agree.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from robustloc.errors import InputError
+from robustloc.graphs.criteria import (
+    FAMILIES,
+    Criterion,
+    UncertaintyParts,
+    angular_spread,
+    covariance_criteria,
+    parse_criterion,
+    singular_value_criteria,
+    step_covariances,
+    uncertainty_matrix,
+    uncertainty_parts,
+    covariance_factor_criteria,
+)
+from robustloc.graphs.guard import TrapGuard
+from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, identification_row
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class PlannerState:
+    """What the planner knows after K bearings (world frame, m, rad).
+
+    positions: (K, 2) believed robot positions u_1..u_K where bearings were taken;
+    azimuths: (K,) measured world-frame azimuths m_k; source: (2,) current estimate s_hat;
+    current: (2,) current robot position (normally positions[-1]); step: r, m;
+    motion: per-step motion noise; bearing_std: sigma_m, rad; model_sigma: sigma_f, m;
+    joint_cov: (4, 4) joint covariance of (u_K, s) in that order (from iSAM2), needed by the
+    posterior family, else None.
+    """
+
+    positions: np.ndarray
+    azimuths: np.ndarray
+    source: np.ndarray
+    current: np.ndarray
+    step: float
+    motion: MotionNoise = field(default_factory=MotionNoise)
+    bearing_std: float = math.radians(10.0) / math.sqrt(3.0)
+    model_sigma: float = 0.0
+    joint_cov: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        def arr(name, shape_tail, ndim):
+            try:
+                a = np.asarray(getattr(self, name), dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise InputError(f"PlannerState.{name} must be numeric") from exc
+            if a.ndim != ndim or a.shape[a.ndim - len(shape_tail):] != shape_tail:
+                raise InputError(f"PlannerState.{name} has shape {a.shape}, expected {('K',) * (ndim - len(shape_tail)) + shape_tail}")
+            if not np.all(np.isfinite(a)):
+                raise InputError(f"PlannerState.{name} must be finite")
+            object.__setattr__(self, name, _readonly(a))
+
+        arr("positions", (2,), 2)
+        arr("azimuths", (), 1)
+        arr("source", (2,), 1)
+        arr("current", (2,), 1)
+        if self.positions.shape[0] != self.azimuths.shape[0] or self.positions.shape[0] < 1:
+            raise InputError("PlannerState: positions and azimuths must have the same length K >= 1")
+        if not isinstance(self.motion, MotionNoise):
+            raise InputError("PlannerState.motion must be a MotionNoise")
+        for name, positive in (("step", True), ("bearing_std", True), ("model_sigma", False)):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 or (positive and v == 0):
+                raise InputError(f"PlannerState.{name} must be a finite {'positive' if positive else 'non-negative'} number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if self.joint_cov is not None:
+            arr("joint_cov", (4, 4), 2)
+            p = self.joint_cov
+            if not np.allclose(p, p.T, rtol=1e-9, atol=1e-15 * max(1.0, float(np.abs(p).max()))):
+                raise InputError("PlannerState.joint_cov must be symmetric")
+            object.__setattr__(self, "joint_cov", _readonly(0.5 * (p + p.T)))
+
+    @property
+    def n_bearings(self) -> int:
+        return int(self.azimuths.shape[0])
+
+    @cached_property
+    def step_covs(self) -> np.ndarray:
+        """Q_k (K, 2, 2), Q_1 = 0 (criteria.step_covariances)."""
+        return step_covariances(self.positions, self.motion)
+
+    @cached_property
+    def normal(self) -> np.ndarray:
+        """J_x^T J_x (2, 2) of the K bearings (eq. 14)."""
+        j = identification_row(self.azimuths)
+        return j.T @ j
+
+    @cached_property
+    def uncertainty(self) -> UncertaintyParts:
+        return uncertainty_parts(self.source, self.positions, self.azimuths, self.step_covs,
+                                 self.bearing_std, self.model_sigma)
+
+    @cached_property
+    def source_covariance(self) -> np.ndarray:
+        """Current 2x2 source covariance: joint_cov's source block, else U U^T (inf if K < 2)."""
+        if self.joint_cov is not None:
+            return self.joint_cov[2:, 2:].copy()
+        parts = self.uncertainty
+        a = parts.normal
+        det = a[0, 0] * a[1, 1] - a[0, 1] ** 2
+        if not det > 1e-12 * (a[0, 0] + a[1, 1]) ** 2:
+            return np.full((2, 2), np.inf)
+        a_inv = np.linalg.inv(a)
+        return a_inv @ parts.b @ a_inv
+
+
+@dataclass(frozen=True, eq=False)
+class PlanResult:
+    """Chosen heading (rad, world), its score, and every grid candidate's score.
+
+    ``criterion`` is the criterion actually used (the guard's warm-up may replace the
+    requested one); ``guard_info`` says what the guard did.
+    """
+
+    heading: float
+    score: float
+    scores: np.ndarray
+    headings: np.ndarray
+    criterion: Criterion
+    guard_info: dict
+
+
+def candidate_headings(n: int) -> np.ndarray:
+    """n headings uniformly spaced in (-pi, pi], rad."""
+    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 3:
+        raise InputError(f"candidates must be an integer >= 3, got {n!r}")
+    return -np.pi + 2.0 * np.pi * np.arange(1, n + 1) / n
+
+
+# ----------------------------------------------------------------------------------------------
+# 2x2 closed forms on arrays of (a, b, c) = [[a, b], [b, c]]
+# ----------------------------------------------------------------------------------------------
+
+def _eig2(a, b, c):
+    """(lambda_max, lambda_min, det, trace) of symmetric 2x2 arrays."""
+    tr = a + c
+    det = a * c - b * b
+    half = 0.5 * (a - c)
+    lam_max = 0.5 * tr + np.sqrt(half * half + b * b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam_min = np.where(lam_max > 0, det / lam_max, 0.0)
+    return lam_max, lam_min, det, tr
+
+
+def _information_criteria(a, b, c) -> dict[str, np.ndarray]:
+    """Criteria of J with J^T J = [[a, b], [b, c]] (identification sense)."""
+    lam_max, lam_min, det, tr = _eig2(a, b, c)
+    lam_min = np.maximum(lam_min, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return {"d": np.sqrt(np.sqrt(np.maximum(det, 0.0))), "cond": np.sqrt(lam_min / lam_max),
+                "e": np.sqrt(lam_min), "a": np.where(det > 0, tr / det, np.inf)}
+
+
+def _covariance_criteria(a, b, c) -> dict[str, np.ndarray]:
+    """Criteria of a covariance [[a, b], [b, c]] (uncertainty / posterior sense)."""
+    lam_max, lam_min, det, tr = _eig2(a, b, c)
+    lam_min = np.maximum(lam_min, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return {"d": np.sqrt(np.sqrt(np.maximum(det, 0.0))),
+                "cond": np.where(lam_max > 0, np.sqrt(lam_min / lam_max), 0.0),
+                "e": np.sqrt(lam_max), "a": tr}
+
+
+def _step_cov_terms(state: PlannerState, cos_a, sin_a):
+    """Q(alpha) entries (q11, q12, q22) of the next step, as in MotionNoise.step_covariance."""
+    r = state.step
+    var_r = (r * state.motion.step_rel_std) ** 2
+    var_t = (r * state.motion.heading_std) ** 2
+    cc, ss, cs = cos_a * cos_a, sin_a * sin_a, cos_a * sin_a
+    return var_r * cc + var_t * ss, (var_r - var_t) * cs, var_r * ss + var_t * cc
+
+
+# ----------------------------------------------------------------------------------------------
+# Fast path
+# ----------------------------------------------------------------------------------------------
+
+def candidate_scores(state: PlannerState, family: str, headings) -> dict[str, np.ndarray]:
+    """Fast path: every criterion of ``family`` for every heading, {"d", "cond", "e", "a"} -> (n,).
+
+    O(K) precomputation (cached on the state) + O(1) vectorised work per candidate.
+    """
+    if family not in FAMILIES:
+        raise InputError(f"unknown criterion family {family!r}")
+    alpha = np.asarray(headings, dtype=float)
+    cos_a, sin_a = np.cos(alpha), np.sin(alpha)
+    r = state.step
+    sx, sy = float(state.source[0]), float(state.source[1])
+    dx = sx - (float(state.current[0]) + r * cos_a)          # d = s_hat - u_{K+1}
+    dy = sy - (float(state.current[1]) + r * sin_a)
+    rho2 = dx * dx + dy * dy
+
+    if family == "identification":
+        inv_rho = 1.0 / np.sqrt(rho2)
+        jx, jy = dy * inv_rho, -dx * inv_rho                 # [sin m, -cos m], m = atan2(dy, dx)
+        n = state.normal
+        return _information_criteria(n[0, 0] + jx * jx, n[0, 1] + jx * jy, n[1, 1] + jy * jy)
+
+    q11, q12, q22 = _step_cov_terms(state, cos_a, sin_a)
+
+    if family == "uncertainty":
+        parts = state.uncertainty
+        inv_rho = 1.0 / np.sqrt(rho2)
+        jx, jy = dy * inv_rho, -dx * inv_rho
+        n, b, t, s = parts.normal, parts.b, parts.t, parts.s_last
+        a11 = n[0, 0] + jx * jx
+        a12 = n[0, 1] + jx * jy
+        a22 = n[1, 1] + jy * jy
+        tjx = t[0, 0] * jx + t[0, 1] * jy                    # T j
+        tjy = t[1, 0] * jx + t[1, 1] * jy
+        s11, s12, s22 = s[0, 0] + q11, s[0, 1] + q12, s[1, 1] + q22   # S_{K+1}
+        w = (s11 * jx * jx + 2.0 * s12 * jx * jy + s22 * jy * jy
+             + rho2 * state.bearing_std ** 2 + state.model_sigma ** 2)
+        b11 = b[0, 0] + 2.0 * tjx * jx + w * jx * jx
+        b12 = b[0, 1] + tjx * jy + jx * tjy + w * jx * jy
+        b22 = b[1, 1] + 2.0 * tjy * jy + w * jy * jy
+        # Cov = A^-1 B A^-1 = adj(A) B adj(A) / det(A)^2, adj(A) = [[p, q], [q, rr]]
+        p, q, rr = a22, -a12, a11
+        det = a11 * a22 - a12 * a12
+        m11, m12 = p * b11 + q * b12, p * b12 + q * b22       # adj(A) B
+        m21, m22 = q * b11 + rr * b12, q * b12 + rr * b22
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_det2 = 1.0 / (det * det)
+        return _covariance_criteria((m11 * p + m12 * q) * inv_det2, (m11 * q + m12 * rr) * inv_det2,
+                                    (m21 * q + m22 * rr) * inv_det2)
+
+    # posterior
+    pj = _joint(state)
+    gx, gy = -dy / rho2, dx / rho2                           # g = dm/ds
+    e, dmat, sig = pj["e"], pj["d"], pj["sigma"]
+    ssum = (e[0, 0] + q11) * gx * gx + 2.0 * (e[0, 1] + q12) * gx * gy + (e[1, 1] + q22) * gy * gy \
+        + state.bearing_std ** 2
+    cx = dmat[0, 0] * gx + dmat[0, 1] * gy                   # c = (P_ss - P_su) g
+    cy = dmat[1, 0] * gx + dmat[1, 1] * gy
+    inv_s = 1.0 / ssum
+    return _covariance_criteria(sig[0, 0] - cx * cx * inv_s, sig[0, 1] - cx * cy * inv_s,
+                                sig[1, 1] - cy * cy * inv_s)
+
+
+def _joint(state: PlannerState) -> dict[str, np.ndarray]:
+    if state.joint_cov is None:
+        raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
+    cache = state.__dict__.get("_joint_terms")
+    if cache is None:
+        p = state.joint_cov
+        uu, us, su, ss = p[:2, :2], p[:2, 2:], p[2:, :2], p[2:, 2:]
+        cache = {"e": uu - us - su + ss, "d": ss - su, "sigma": ss}
+        state.__dict__["_joint_terms"] = cache            # cache only; the state stays immutable
+    return cache
+
+
+# ----------------------------------------------------------------------------------------------
+# Reference path
+# ----------------------------------------------------------------------------------------------
+
+def reference_scores(state: PlannerState, family: str, headings) -> dict[str, np.ndarray]:
+    """Reference path: rebuild the full matrices per candidate (SVD, pinv, inverses). Slow."""
+    if family not in FAMILIES:
+        raise InputError(f"unknown criterion family {family!r}")
+    alpha = np.asarray(headings, dtype=float).reshape(-1)
+    out = {name: np.empty(alpha.shape) for name in ("d", "cond", "e", "a")}
+    for i, a in enumerate(alpha):
+        u_next = state.current + state.step * np.array([math.cos(a), math.sin(a)])
+        m_next = azimuth(state.source, u_next)
+        if family == "identification":
+            jx = identification_row(np.append(state.azimuths, m_next))
+            crit = singular_value_criteria(jx)
+        elif family == "uncertainty":
+            q_next = state.motion.step_covariance(a, state.step)
+            qs = np.concatenate([state.step_covs, q_next[None]], axis=0)
+            umat = uncertainty_matrix(state.source, np.vstack([state.positions, u_next]),
+                                      np.append(state.azimuths, m_next), state.motion,
+                                      state.bearing_std, state.model_sigma, step_covs=qs)
+            crit = covariance_factor_criteria(umat)
+        else:
+            if state.joint_cov is None:
+                raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
+            p_pred = state.joint_cov.copy()
+            p_pred[:2, :2] += state.motion.step_covariance(a, state.step)
+            g = azimuth_gradient(state.source, u_next)
+            h = np.concatenate([-g, g])[None, :]
+            info = np.linalg.inv(p_pred) + h.T @ h / state.bearing_std ** 2
+            crit = covariance_criteria(np.linalg.inv(info)[2:, 2:])
+        for name in out:
+            out[name][i] = crit[name]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Planning
+# ----------------------------------------------------------------------------------------------
+
+def _guard_setup(state: PlannerState, criterion: Criterion, guard: TrapGuard):
+    """(criterion actually used, sigma_max, info dict)."""
+    d = state.source - state.current
+    rng = float(math.hypot(d[0], d[1]))
+    cov = state.source_covariance
+    sigma_max = float(math.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0))) if np.all(np.isfinite(cov)) else math.inf
+    spread = angular_spread(state.azimuths)
+    info = {"enabled": guard.enabled, "requested": criterion.key, "sigma_max": sigma_max,
+            "spread_deg": math.degrees(spread), "range": rng, "warmup": None}
+    used = criterion
+    if criterion.family != "identification":
+        reason = guard.in_warmup(state.n_bearings, spread, sigma_max, rng)
+        if reason is not None:
+            used = parse_criterion(guard.warmup_criterion)
+            info["warmup"] = reason
+    info["standoff"] = guard.standoff(sigma_max, state.step)
+    return used, sigma_max, info
+
+
+def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
+    scores = scorer(state, criterion.family, headings)[criterion.name]
+    allowed = guard.feasible(headings, state.current, state.source, state.step, sigma_max)
+    masked = np.where(allowed, scores, np.nan)
+    fallback = not np.any(allowed & np.isfinite(scores))
+    best = criterion.best_index(scores if fallback else masked)
+    heading, score = float(headings[best]), float(scores[best])
+    if refine and not fallback:
+        width = 2.0 * np.pi / headings.size
+        for _ in range(3):
+            fine = heading + np.linspace(-width, width, 21)
+            fs = scorer(state, criterion.family, fine)[criterion.name]
+            ok = guard.feasible(fine, state.current, state.source, state.step, sigma_max) & np.isfinite(fs)
+            if ok.any():
+                j = criterion.best_index(np.where(ok, fs, np.nan))
+                if criterion.better(float(fs[j]), score):
+                    heading, score = float(fine[j]), float(fs[j])
+            width /= 10.0
+    heading = float(math.remainder(heading, 2.0 * math.pi))
+    if heading == -math.pi:
+        heading = math.pi
+    return heading, score, scores, int(np.count_nonzero(allowed)), fallback
+
+
+def plan_heading(state: PlannerState, criterion="uncertainty-d", candidates: int = 360, refine: bool = True,
+                 guard: TrapGuard | None = None) -> PlanResult:
+    """Choose the next heading alpha_{K+1} (rad, world) by the predicted criterion (fast path).
+
+    ``criterion``: a Criterion or key like "uncertainty-d"; ``candidates``: grid size over
+    (-pi, pi]; ``refine``: finer grids around the best candidate (never worse than the grid
+    best); ``guard``: TrapGuard (default TrapGuard(); TrapGuard.off() for the plain greedy rule).
+    """
+    return _plan(state, criterion, candidates, refine, guard, candidate_scores)
+
+
+def plan_heading_reference(state: PlannerState, criterion="uncertainty-d", candidates: int = 360,
+                           refine: bool = False, guard: TrapGuard | None = None) -> PlanResult:
+    """Same as :func:`plan_heading` but scored by :func:`reference_scores` (slow, for tests)."""
+    return _plan(state, criterion, candidates, refine, guard, reference_scores)
+
+
+def _plan(state, criterion, candidates, refine, guard, scorer) -> PlanResult:
+    if not isinstance(state, PlannerState):
+        raise InputError("state must be a PlannerState")
+    crit = parse_criterion(criterion)
+    if crit.family == "posterior" and state.joint_cov is None:
+        raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
+    guard = TrapGuard() if guard is None else guard
+    if not isinstance(guard, TrapGuard):
+        raise InputError("guard must be a TrapGuard")
+    headings = candidate_headings(candidates)
+    used, sigma_max, info = _guard_setup(state, crit, guard)
+    heading, score, scores, n_allowed, fallback = _choose(state, used, headings, guard, sigma_max, scorer, refine)
+    info.update({"used": used.key, "allowed": n_allowed, "fallback": fallback})
+    return PlanResult(heading=heading, score=score, scores=scores, headings=headings, criterion=used, guard_info=info)

@@ -1,0 +1,47 @@
+"""One exception root for the whole project (STYLE §5).
+
+Every error robustloc raises on purpose derives from :class:`RobustlocError`; the CLI
+turns it into one line on stderr and exit code 1. Subpackages subclass the families
+below rather than inventing new roots.
+"""
+
+from __future__ import annotations
+
+
+class RobustlocError(Exception):
+    """Root of every error robustloc raises on purpose."""
+
+
+class InputError(RobustlocError, ValueError):
+    """A value handed to robustloc is malformed, non-finite or out of range.
+
+    The object that refused it is left unchanged.
+    """
+
+
+class ObservabilityError(RobustlocError):
+    """The source (or another variable) is not yet constrained by the measurements."""
+
+
+class EstimationError(RobustlocError):
+    """The solver failed; ``variable`` names the unconstrained key when GTSAM says so."""
+
+    def __init__(self, message: str, variable: str | None = None) -> None:
+        super().__init__(message)
+        self.variable = variable
+
+
+class ConfigError(RobustlocError):
+    """A configuration file or value is invalid."""
+
+
+class WireError(RobustlocError):
+    """A message on the wire (JSON payload, MAVLink frame) cannot be decoded."""
+
+
+class SecurityError(RobustlocError):
+    """A key file, signature or access rule refused an operation."""
+
+
+class TransportError(RobustlocError):
+    """A Zenoh session, socket or link could not be opened or used."""

@@ -1,0 +1,1 @@
+"""robustloc.sim."""

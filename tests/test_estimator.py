@@ -1,0 +1,187 @@
+"""graphs.estimator: iSAM2 fixed-lag graph and the pseudo-linear estimator."""
+
+import math
+
+import numpy as np
+import pytest
+
+from robustloc.errors import EstimationError, InputError, ObservabilityError
+from robustloc.graphs import estimator as E
+from robustloc.graphs.models import MotionNoise, azimuth, body_bearing, motion_step, wrap_angle
+
+SOURCE = np.array([0.0, 1.0])
+BOUND = math.radians(10.0)
+
+
+def drive(est, steps, seed=0, heading=lambda u, k: azimuth(SOURCE, u) + math.pi / 2, frame="world",
+          motion=MotionNoise()):
+    """Paper scenario: circle-ish path, noisy motion, uniform +-10 deg bearings."""
+    rng = np.random.default_rng(seed)
+    u, th = np.zeros(2), 0.0
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    snaps = []
+    for k in range(steps + 1):
+        if k:
+            a = heading(u, k)
+            r, a_true = motion.sample(rng, a, 0.01)
+            u = motion_step(u, a_true, r)
+            th = a_true
+            est.add_odometry(1, 0.01 * np.array([math.cos(a), math.sin(a)]), a)
+        noise = rng.uniform(-BOUND, BOUND)
+        z = azimuth(SOURCE, u) if frame == "world" else body_bearing(SOURCE, np.r_[u, th])
+        est.add_bearing(1, wrap_angle(z + noise), frame=frame)
+        snaps.append(est.update())
+    return snaps, u
+
+
+@pytest.mark.parametrize("kind", ["graph", "implicit"])
+def test_converges_on_paper_circle(kind):
+    est = E.make_estimator(kind)
+    snaps, _ = drive(est, 120, seed=4)
+    last = snaps[-1]
+    assert last.observable and last.reason == ""
+    err = np.linalg.norm(last.source - SOURCE)
+    assert err < (0.05 if kind == "graph" else 0.2)
+    # covariance is a real covariance
+    assert np.allclose(last.source_cov, last.source_cov.T)
+    assert np.all(np.linalg.eigvalsh(last.source_cov) > 0)
+
+
+def test_source_enters_only_when_observable():
+    est = E.GraphEstimator()
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    est.add_bearing(1, math.pi / 2)
+    s = est.update()
+    assert not s.observable and "two bearings" in s.reason
+    with pytest.raises(ObservabilityError):
+        est.source_estimate()
+    snaps, _ = drive(E.GraphEstimator(), 60, seed=1)
+    first = next(i for i, s in enumerate(snaps) if s.observable)
+    assert first > 1
+    assert all(s.observable for s in snaps[first:])
+    assert all(s.reason for s in snaps[:first])
+
+
+def test_all_bearings_from_one_point_reports_no_baseline():
+    est = E.GraphEstimator()
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        est.add_bearing(1, math.pi / 2 + rng.uniform(-BOUND, BOUND))
+        s = est.update()
+    assert not s.observable and "baseline" in s.reason
+
+
+def test_collinear_path_along_line_of_sight_never_crashes():
+    est = E.GraphEstimator()
+    snaps, _ = drive(est, 80, seed=2, heading=lambda u, k: azimuth(SOURCE, u))
+    # no exception; whatever the state, it says why when not observable
+    assert all(s.observable or s.reason for s in snaps)
+    assert est.failures == 0 or est.last_failure
+
+
+def test_lag_window_matches_full_smoothing():
+    short, _ = drive(E.GraphEstimator(E.EstimatorConfig(lag=30)), 150, seed=7)
+    full, _ = drive(E.GraphEstimator(E.EstimatorConfig(lag=10_000)), 150, seed=7)
+    a, b = short[-1].source, full[-1].source
+    sig = math.sqrt(np.linalg.eigvalsh(full[-1].source_cov)[-1])
+    assert np.linalg.norm(a - b) < 0.2 * sig
+
+
+def test_joint_covariance_consistent_with_marginal():
+    est = E.GraphEstimator()
+    snaps, _ = drive(est, 50, seed=3)
+    j = est.joint_covariance(1)
+    assert j.shape == (4, 4)
+    assert np.allclose(j, j.T, atol=1e-15)
+    assert np.allclose(j[2:, 2:], snaps[-1].source_cov, rtol=1e-9, atol=1e-15)
+    assert np.all(np.linalg.eigvalsh(j) > 0)
+    # position block in the world frame: the dead-reckoning covariance of 50 steps along
+    # the path is larger across than along track, never larger than the summed step covs
+    q = sum(MotionNoise().step_covariance(0.0, 0.01) for _ in range(50))
+    assert np.trace(j[:2, :2]) <= 1.5 * np.trace(q)
+
+
+def test_body_frame_bearings_converge():
+    est = E.GraphEstimator()
+    snaps, _ = drive(est, 120, seed=5, frame="body")
+    assert snaps[-1].observable
+    assert np.linalg.norm(snaps[-1].source - SOURCE) < 0.1
+
+
+@pytest.mark.parametrize("call", [
+    lambda e: e.add_bearing(1, float("nan")),
+    lambda e: e.add_bearing(1, float("inf")),
+    lambda e: e.add_bearing(2, 0.1),
+    lambda e: e.add_bearing(1, 0.1, frame="camera"),
+    lambda e: e.add_bearing(1, 0.1, sigma=-1.0),
+    lambda e: e.add_bearing(1, 0.1, pose_index=99),
+    lambda e: e.add_odometry(1, [0.0, 0.0]),
+    lambda e: e.add_odometry(1, [float("nan"), 0.01]),
+    lambda e: e.add_odometry(1, [0.01, 0.0], heading=float("inf")),
+    lambda e: e.add_vehicle(1, (0.0, 0.0, 0.0)),
+    lambda e: e.add_vehicle(3, (float("nan"), 0.0, 0.0)),
+])
+@pytest.mark.parametrize("kind", ["graph", "implicit"])
+def test_bad_input_raises_and_changes_nothing(kind, call):
+    est, twin = E.make_estimator(kind), E.make_estimator(kind)
+    snaps, _ = drive(est, 30, seed=9)
+    drive(twin, 30, seed=9)
+    before = (len(est.bearings), {v: len(t.poses) for v, t in est.tracks.items()})
+    with pytest.raises(InputError):
+        call(est)
+    assert (len(est.bearings), {v: len(t.poses) for v, t in est.tracks.items()}) == before
+    # the refused input left no trace: the next update equals the twin's, bit for bit
+    s, t = est.update(), twin.update()
+    assert s.bearings == t.bearings == snaps[-1].bearings
+    assert np.array_equal(s.source, t.source)
+    assert np.array_equal(s.source_cov, t.source_cov)
+
+
+def test_duplicate_bearing_refused():
+    est = E.GraphEstimator()
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    est.add_bearing(1, 0.5)
+    with pytest.raises(InputError, match="duplicate"):
+        est.add_bearing(1, 0.5)
+
+
+def test_gtsam_failure_is_caught_named_and_rolled_back():
+    est = E.GraphEstimator()
+    snaps, u = drive(est, 40, seed=6)
+    good = snaps[-1]
+
+    class FailOnce:
+        """The real smoother, except that its next update raises GTSAM's error."""
+
+        def __init__(self, real):
+            self.real = real
+
+        def update(self, *args):
+            raise RuntimeError(f"\nIndeterminate linear system detected while working near variable\n"
+                               f"{E.SOURCE_KEY} (Symbol: s0).\n")
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+
+    est._smoother = FailOnce(est._smoother)
+    est.add_odometry(1, [0.01, 0.0])
+    est.add_bearing(1, 1.2)
+    s = est.update()
+    assert s.failure and "near source" in s.failure
+    assert est.failures == 1 and not s.observable
+    assert s.bearings == good.bearings + 1          # nothing accepted was lost
+    # the rollback rebuilt a working smoother from the records; the source re-enters
+    for k in range(3):
+        est.add_odometry(1, [0.0, 0.01])
+        est.add_bearing(1, azimuth(SOURCE, u + [0.01, 0.01 * (k + 1)]))
+        s2 = est.update()
+    assert s2.failure == ""
+    assert s2.observable
+    assert np.linalg.norm(s2.source - good.source) < 0.2
+
+
+def test_estimation_error_carries_variable():
+    err = EstimationError("x", variable="source")
+    assert err.variable == "source"
+    assert E.describe_key(E.pose_key(3, 17)) == "pose v3#17"

@@ -1,0 +1,84 @@
+"""graphs.factors: analytic Jacobians against gtsam.utils.numerical_derivative."""
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDerivative22
+
+from robustloc.errors import InputError
+from robustloc.graphs.factors import (azimuth_error, azimuth_factor, body_bearing_factor, odometry_error,
+                                      odometry_factor)
+from robustloc.graphs.models import MotionNoise, azimuth, body_bearing
+
+rng = np.random.default_rng(11)
+
+
+def random_pose():
+    return gtsam.Pose2(*rng.uniform(-2, 2, 2), rng.uniform(-math.pi, math.pi))
+
+
+@pytest.mark.parametrize("trial", range(25))
+def test_azimuth_jacobians_match_numerical(trial):
+    pose, src = random_pose(), rng.uniform(-3, 3, 2)
+    m = rng.uniform(-math.pi, math.pi)
+    jac = [None, None]
+    azimuth_error(pose, src, m, jac)
+    f = lambda p, s: azimuth_error(p, s, m)  # noqa: E731
+    num_p = numericalDerivative21(f, pose, src)
+    num_s = numericalDerivative22(f, pose, src)
+    assert np.allclose(jac[0], num_p, atol=1e-6)
+    assert np.allclose(jac[1], num_s, atol=1e-6)
+
+
+@pytest.mark.parametrize("trial", range(25))
+def test_odometry_jacobians_match_numerical(trial):
+    a, b = random_pose(), random_pose()
+    d, h = rng.uniform(-1, 1, 2), rng.uniform(-3, 3)
+    jac = [None, None]
+    odometry_error(a, b, d, h, jac)
+    f = lambda pa, pb: odometry_error(pa, pb, d, h)  # noqa: E731
+    assert np.allclose(jac[0], numericalDerivative21(f, a, b), atol=1e-6)
+    assert np.allclose(jac[1], numericalDerivative22(f, a, b), atol=1e-6)
+
+
+def test_azimuth_factor_zero_error_at_truth_and_wrapped():
+    pose, src = gtsam.Pose2(0.0, 0.0, 0.3), np.array([-1.0, -1e-9])
+    m = azimuth(src, [0.0, 0.0])   # close to +pi
+    v = gtsam.Values()
+    v.insert(1, pose)
+    v.insert(2, src)
+    f = azimuth_factor(1, 2, m, 0.1)
+    assert f.error(v) == pytest.approx(0.0, abs=1e-12)
+    # a measurement on the other side of the +-pi cut is a small error, not 2 pi
+    f2 = azimuth_factor(1, 2, -math.pi + 0.01, 0.1)
+    assert abs(f2.unwhitenedError(v)[0]) < 0.02
+
+
+def test_body_bearing_factor_agrees_with_model():
+    pose, src = gtsam.Pose2(0.2, -0.1, 1.0), np.array([1.0, 2.0])
+    b = body_bearing(src, [0.2, -0.1, 1.0])
+    v = gtsam.Values()
+    v.insert(1, pose)
+    v.insert(2, src)
+    assert body_bearing_factor(1, 2, b, 0.05).error(v) == pytest.approx(0.0, abs=1e-12)
+    assert body_bearing_factor(1, 2, b + 0.05, 0.05).error(v) == pytest.approx(0.5, rel=1e-6)
+
+
+def test_odometry_factor_covariance_from_motion_model():
+    mn = MotionNoise(0.01, math.radians(0.1))
+    d = np.array([0.0, 0.01])
+    f = odometry_factor(1, 2, d, math.pi / 2, mn, 1e-3)
+    cov = np.linalg.inv(f.noiseModel().R().T @ f.noiseModel().R())
+    q = mn.step_covariance(math.pi / 2, 0.01)
+    assert np.allclose(cov[:2, :2], q, rtol=1e-6)
+    assert cov[2, 2] == pytest.approx(1e-6)
+
+
+def test_odometry_factor_refuses_zero_and_nonfinite_steps():
+    mn = MotionNoise()
+    with pytest.raises(InputError):
+        odometry_factor(1, 2, [0.0, 0.0], 0.0, mn, 1e-3)
+    with pytest.raises(InputError):
+        odometry_factor(1, 2, [float("nan"), 0.0], 0.0, mn, 1e-3)

@@ -1,0 +1,87 @@
+"""graphs.models: eqs. 11-13, angle wrapping, motion covariance."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from robustloc.errors import InputError
+from robustloc.graphs import models as M
+
+angles = st.floats(-50.0, 50.0, allow_nan=False)
+
+
+@given(angles)
+def test_wrap_angle_range_and_equivalence(a):
+    w = M.wrap_angle(a)
+    assert -math.pi < w <= math.pi
+    assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9)
+    assert math.isclose(math.sin(w), math.sin(a), abs_tol=1e-9)
+
+
+def test_wrap_angle_pi_maps_to_plus_pi():
+    assert M.wrap_angle(-math.pi) == pytest.approx(math.pi)
+    assert M.wrap_angle(3 * math.pi) == pytest.approx(math.pi)
+
+
+def test_motion_step_eq11_and_broadcast():
+    u = M.motion_step([1.0, 2.0], math.pi / 2, 0.5)
+    assert u == pytest.approx([1.0, 2.5])
+    many = M.motion_step([0.0, 0.0], np.array([0.0, math.pi]), 2.0)
+    assert many.shape == (2, 2)
+    assert many[1] == pytest.approx([-2.0, 0.0])
+
+
+def test_azimuth_compass_convention():
+    # north = +x -> 0, east = +y -> +pi/2 (DESIGN §2)
+    assert M.azimuth([1, 0], [0, 0]) == pytest.approx(0.0)
+    assert M.azimuth([0, 1], [0, 0]) == pytest.approx(math.pi / 2)
+
+
+@settings(max_examples=50)
+@given(st.floats(-5, 5), st.floats(-5, 5), st.floats(-5, 5), st.floats(-5, 5))
+def test_implicit_residual_zero_for_exact_bearing_and_jacobians(sx, sy, ux, uy):
+    s, u = np.array([sx, sy]), np.array([ux, uy])
+    if np.linalg.norm(s - u) < 1e-3:
+        return
+    m = M.azimuth(s, u)
+    assert abs(M.implicit_residual(s, u, m)) < 1e-9
+    jx, ju, jm = M.implicit_jacobians(s, u, m)
+    # J_m equals the range for an exact bearing (paper: rho_k)
+    assert jm == pytest.approx(np.linalg.norm(s - u), rel=1e-9)
+    assert ju == pytest.approx(-jx)
+    # finite differences of f(u, x, m)
+    h = 1e-6
+    for i in range(2):
+        e = np.eye(2)[i] * h
+        num_x = (M.implicit_residual(s + e, u, m) - M.implicit_residual(s - e, u, m)) / (2 * h)
+        num_u = (M.implicit_residual(s, u + e, m) - M.implicit_residual(s, u - e, m)) / (2 * h)
+        assert num_x == pytest.approx(jx[i], abs=1e-6)
+        assert num_u == pytest.approx(ju[i], abs=1e-6)
+    num_m = (M.implicit_residual(s, u, m + h) - M.implicit_residual(s, u, m - h)) / (2 * h)
+    assert num_m == pytest.approx(jm, rel=1e-5, abs=1e-7)
+
+
+def test_step_covariance_matches_sampled_displacements():
+    noise = M.MotionNoise(0.05, math.radians(5.0))
+    rng = np.random.default_rng(3)
+    a0, r0 = 0.7, 2.0
+    d = np.array([M.motion_step([0, 0], a, r) for r, a in (noise.sample(rng, a0, r0) for _ in range(40000))])
+    emp = np.cov(d.T)
+    q = noise.step_covariance(a0, r0)
+    # first-order model vs bounded-uniform samples: within a few percent
+    assert np.allclose(emp, q, rtol=0.05, atol=1e-3 * np.abs(q).max())
+
+
+def test_motion_noise_rejects_bad_bounds():
+    with pytest.raises(InputError):
+        M.MotionNoise(float("nan"), 0.1)
+    with pytest.raises(InputError):
+        M.MotionNoise(0.01, -1.0)
+
+
+@pytest.mark.parametrize("bad", [[1.0], [float("inf"), 0.0], "ab", None])
+def test_check_point_rejects(bad):
+    with pytest.raises(InputError):
+        M.check_point(bad, "p")

@@ -1,0 +1,239 @@
+"""Heading planner (graphs/planner.py) and the greedy-trap guard (graphs/guard.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robustloc.errors import InputError, ObservabilityError
+from robustloc.graphs.criteria import NAMES, Criterion, all_criteria, pseudo_linear_estimate
+from robustloc.graphs.guard import TrapGuard
+from robustloc.graphs.models import MotionNoise, azimuth, motion_step, wrap_angle
+from robustloc.graphs.planner import (
+    PlannerState,
+    candidate_headings,
+    candidate_scores,
+    plan_heading,
+    plan_heading_reference,
+    reference_scores,
+)
+from robustloc.sim.scenarios import load_scenario
+
+PAPER = load_scenario("paper-2016")
+
+
+def random_state(rng: np.random.Generator) -> PlannerState:
+    """Random geometry: K in 2..150, random-walk path, source somewhere around it."""
+    k = int(rng.integers(2, 151))
+    r = float(rng.uniform(0.01, 2.0))
+    heads = np.cumsum(rng.normal(scale=rng.uniform(0.05, 1.5), size=k - 1)) + rng.uniform(-np.pi, np.pi)
+    u = np.vstack([np.zeros(2), np.cumsum(r * np.stack([np.cos(heads), np.sin(heads)], 1), axis=0)])
+    u += rng.normal(size=2) * 10 * r
+    src = u[-1] + rng.normal(size=2) * r * rng.uniform(3.0, 50.0)
+    sigma_m = float(rng.uniform(0.005, 0.3))
+    m = azimuth(src, u) + rng.normal(scale=sigma_m, size=k)
+    a = rng.normal(size=(4, 4))
+    joint = (a @ a.T + 0.05 * np.eye(4)) * (r * rng.uniform(0.1, 5.0)) ** 2
+    return PlannerState(u, m, src + rng.normal(size=2) * r, u[-1], r,
+                        MotionNoise(float(rng.uniform(0, 0.1)), float(rng.uniform(0, 0.1))),
+                        sigma_m, float(rng.uniform(0, 0.2)) * r, joint)
+
+
+def test_fast_path_matches_reference_on_random_states():
+    """>= 200 random states x 3 families x 4 criteria: every score to 1e-9 relative, same choice."""
+    rng = np.random.default_rng(20160)
+    headings = candidate_headings(24)
+    worst, ties = 0.0, 0
+    for _ in range(200):
+        state = random_state(rng)
+        for family in ("identification", "uncertainty", "posterior"):
+            fast, ref = candidate_scores(state, family, headings), reference_scores(state, family, headings)
+            for name in NAMES:
+                rel = np.abs(fast[name] - ref[name]) / np.abs(ref[name])
+                worst = max(worst, float(rel.max()))
+                c = Criterion(family, name)
+                i, j = c.best_index(fast[name]), c.best_index(ref[name])
+                if i != j:       # only acceptable for an exact tie in the reference
+                    assert abs(ref[name][i] - ref[name][j]) <= 1e-12 * abs(ref[name][j])
+                    ties += 1
+    assert worst < 1e-9, worst
+    assert ties == 0
+
+
+def test_plan_heading_fast_equals_reference_result():
+    rng = np.random.default_rng(7)
+    state = random_state(rng)
+    for crit in all_criteria():
+        fast = plan_heading(state, crit, candidates=72, refine=False, guard=TrapGuard.off())
+        ref = plan_heading_reference(state, crit, candidates=72, guard=TrapGuard.off())
+        assert fast.heading == ref.heading
+        np.testing.assert_allclose(fast.scores, ref.scores, rtol=1e-9)
+
+
+def test_candidates_and_refinement_never_worse():
+    h = candidate_headings(360)
+    assert h.shape == (360,) and h[-1] == pytest.approx(math.pi) and h[0] > -math.pi
+    rng = np.random.default_rng(11)
+    improved = 0
+    for _ in range(20):
+        state = random_state(rng)
+        for crit in all_criteria():
+            coarse = plan_heading(state, crit, candidates=36, refine=False, guard=TrapGuard.off())
+            fine = plan_heading(state, crit, candidates=36, refine=True, guard=TrapGuard.off())
+            assert not crit.better(coarse.score, fine.score)
+            assert -math.pi < fine.heading <= math.pi
+            # the refined score is the true score at the refined heading
+            again = candidate_scores(state, crit.family, [fine.heading])[crit.name][0]
+            assert again == pytest.approx(fine.score, rel=1e-9)
+            improved += crit.better(fine.score, coarse.score)
+    assert improved > 0
+
+
+def test_identification_d_moves_across_the_line_of_sight():
+    # two bearings along x toward a source due east: best next step is perpendicular to LOS
+    u = np.array([[0.0, 0.0], [0.01, 0.0]])
+    src = np.array([0.0, 1.0])
+    state = PlannerState(u, azimuth(src, u), src, u[-1], 0.01)
+    res = plan_heading(state, "identification-d", guard=TrapGuard.off())
+    los = azimuth(src, u[-1])
+    assert abs(math.cos(res.heading - los)) < 0.05
+
+
+def test_planner_state_refuses_bad_input():
+    u, m = np.zeros((2, 2)) + [[0, 0], [0.01, 0]], np.array([1.5, 1.5])
+    with pytest.raises(InputError):
+        PlannerState(u, m[:1], [0, 1], u[-1], 0.01)
+    with pytest.raises(InputError):
+        PlannerState(u, [np.nan, 1.0], [0, 1], u[-1], 0.01)
+    with pytest.raises(InputError):
+        PlannerState(u, m, [0, 1], u[-1], 0.0)
+    with pytest.raises(InputError):
+        PlannerState(u, m, [0, 1], u[-1], 0.01, joint_cov=np.ones((3, 3)))
+    with pytest.raises(InputError):
+        PlannerState(u, m, [0, 1], u[-1], 0.01, joint_cov=np.arange(16.0).reshape(4, 4))
+    state = PlannerState(u, m, [0, 1], u[-1], 0.01)
+    with pytest.raises(InputError):
+        plan_heading(state, "posterior-d")                 # needs the joint covariance
+    with pytest.raises(InputError):
+        plan_heading(state, "uncertainty-x")
+    with pytest.raises(InputError):
+        plan_heading(state, "uncertainty-d", candidates=1)
+    with pytest.raises(ValueError):                        # arrays are read-only
+        state.positions[0, 0] = 5.0
+
+
+# ---------------------------------------------------------------- closed loop (no GTSAM)
+
+def closed_loop(criterion, guard, seed, steps=120, scn=PAPER, candidates=90):
+    """Drive the scenario with the pseudo-linear estimate; returns (final error m, states)."""
+    rng = np.random.default_rng(seed)
+    src, true = scn.source_array, scn.start_array.copy()
+    believed = true.copy()
+    noise, bound = scn.motion_noise, scn.bearing_bound
+    pos, az = [believed.copy()], [wrap_angle(azimuth(src, true) + rng.uniform(-bound, bound))]
+    heading, states = scn.start_heading, []
+    for _ in range(1, steps):
+        try:
+            est = pseudo_linear_estimate(np.array(pos), np.array(az))
+        except ObservabilityError:
+            est = None
+        if est is not None:
+            state = PlannerState(np.array(pos), np.array(az), est, believed, scn.step, noise, scn.bearing_std)
+            heading = plan_heading(state, criterion, candidates=candidates, refine=False, guard=guard).heading
+            states.append(state)
+        r, a = noise.sample(rng, heading, scn.step)
+        true = motion_step(true, a, r)
+        believed = motion_step(believed, heading, scn.step)
+        pos.append(believed.copy())
+        az.append(wrap_angle(azimuth(src, true) + rng.uniform(-bound, bound)))
+    final = pseudo_linear_estimate(np.array(pos), np.array(az))
+    return float(np.linalg.norm(final - src)), states
+
+
+def _off_los(heading, state):
+    """|sin| of the angle between a heading and the line of sight to the estimate."""
+    return abs(math.sin(heading - azimuth(state.source, state.current)))
+
+
+@pytest.fixture(scope="module")
+def trapped_state():
+    """The unguarded uncertainty-d run (paper-2016, seed 1) after 40 steps: parked on a wrong estimate."""
+    _, states = closed_loop("uncertainty-d", TrapGuard.off(), seed=1, steps=41)
+    return states[-1]
+
+
+def test_unguarded_criterion_is_trapped_and_guard_frees_it(trapped_state):
+    st = trapped_state
+    rng_to_est = float(np.linalg.norm(st.source - st.current))
+    assert np.linalg.norm(st.source - PAPER.source_array) > 0.5       # the estimate is wrong ...
+    assert rng_to_est < 5 * st.step                                   # ... and the robot sits on it
+    off = plan_heading(st, "uncertainty-d", guard=TrapGuard.off())
+    assert _off_los(off.heading, st) < math.sin(math.radians(20))     # greedy: along the line of sight
+    on = plan_heading(st, "uncertainty-d", guard=TrapGuard())
+    assert _off_los(on.heading, st) >= math.sin(math.radians(20)) - 1e-9
+    assert on.guard_info["warmup"] is not None and on.criterion.key == "identification-d"
+    # without warm-up, line-of-sight exclusion + standoff alone still refuse the trap
+    no_warm = TrapGuard(warmup_steps=0, min_spread_deg=0, max_relative_sigma=0)
+    res = plan_heading(st, "uncertainty-d", guard=no_warm)
+    assert res.criterion.key == "uncertainty-d"
+    assert _off_los(res.heading, st) >= math.sin(math.radians(20)) - 1e-9
+
+
+def test_standoff_respected(trapped_state):
+    st = trapped_state
+    guard = TrapGuard(warmup_steps=0, min_spread_deg=0, max_relative_sigma=0, los_exclusion_deg=0)
+    res = plan_heading(st, "uncertainty-d", guard=guard)
+    radius = res.guard_info["standoff"]
+    assert radius >= guard.min_standoff_steps * st.step
+    now = np.linalg.norm(st.source - st.current)
+    nxt = np.linalg.norm(st.source - motion_step(st.current, res.heading, st.step))
+    assert now < radius and nxt >= now                 # inside the radius: never closer
+    # outside the radius: every allowed candidate keeps the standoff
+    far = PlannerState(st.positions, st.azimuths, st.current + [0.0, radius + 0.5 * st.step], st.current,
+                       st.step, st.motion, st.bearing_std)
+    res = plan_heading(far, "uncertainty-d", guard=guard)
+    nxt = np.linalg.norm(far.source - motion_step(far.current, res.heading, far.step))
+    assert nxt >= res.guard_info["standoff"]
+    allowed = guard.feasible(res.headings, far.current, far.source, far.step, res.guard_info["sigma_max"])
+    ends = np.linalg.norm(far.source - motion_step(far.current, res.headings, far.step), axis=1)
+    assert np.all(ends[allowed] >= res.guard_info["standoff"]) and not allowed.all()
+
+
+def test_warmup_then_requested_criterion():
+    _, states = closed_loop("uncertainty-d", TrapGuard(), seed=3, steps=120)
+    early, late = states[2], states[-1]
+    res = plan_heading(early, "uncertainty-d")
+    assert res.criterion.key == "identification-d" and "bearings" in res.guard_info["warmup"]
+    assert res.guard_info["requested"] == "uncertainty-d"
+    res = plan_heading(late, "uncertainty-d")
+    assert res.guard_info["warmup"] is None and res.criterion.key == "uncertainty-d"
+    # identification criteria are never replaced
+    assert plan_heading(early, "identification-e").criterion.key == "identification-e"
+    # the guard off is the plain grid optimum
+    plain = plan_heading(late, "uncertainty-d", refine=False, guard=TrapGuard.off())
+    scores = candidate_scores(late, "uncertainty", candidate_headings(360))["d"]
+    assert plain.heading == candidate_headings(360)[int(np.argmin(scores))]
+
+
+@pytest.mark.parametrize("bad", [dict(warmup_steps=-1), dict(los_exclusion_deg=95.0), dict(standoff_sigmas=math.nan),
+                                 dict(warmup_criterion="uncertainty-d"), dict(warmup_criterion="nope")])
+def test_guard_refuses_bad_config(bad):
+    with pytest.raises(InputError):
+        TrapGuard(**bad)
+
+
+def test_guard_prevents_divergence_closed_loop():
+    """paper-2016, uncertainty-d, 20 seeds, 120 steps: greedy diverges, guarded does not.
+
+    Measured (90 candidates): unguarded 19/20 runs end > 0.5 m off (parked on a wrong early
+    estimate, median error 0.99 m); guarded median 0.043 m, worst 0.074 m
+    (identification-d for comparison: median 0.053 m, worst 0.127 m).
+    """
+    off = np.array([closed_loop("uncertainty-d", TrapGuard.off(), seed)[0] for seed in range(20)])
+    on = np.array([closed_loop("uncertainty-d", TrapGuard(), seed)[0] for seed in range(20)])
+    print(f"unguarded: median {np.median(off):.3f} m, diverged {(off > 0.5).sum()}/20; "
+          f"guarded: median {np.median(on):.3f} m, max {on.max():.3f} m")
+    assert (off > 0.5).sum() >= 10
+    assert on.max() < 0.15
