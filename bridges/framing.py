@@ -1,0 +1,146 @@
+"""Split bytes into raw MAVLink frames and classify bad ones, without re-encoding.
+
+A Zenoh sample carries one raw frame (several back-to-back frames are accepted too);
+a UDP datagram or a TCP stream may carry several or partial frames. The splitter
+reads the MAVLink 1/2 header to find each frame's length, so the bytes forwarded are
+exactly the bytes received (CRC and signature intact).
+"""
+
+from __future__ import annotations
+
+import importlib
+import struct
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any
+
+from robustloc.errors import ConfigError
+
+MAGIC_V1 = 0xFE
+MAGIC_V2 = 0xFD
+HEADER_V1 = 6
+HEADER_V2 = 10
+CRC_LEN = 2
+SIGNATURE_LEN = 13
+IFLAG_SIGNED = 0x01
+MAX_FRAME = HEADER_V2 + 255 + CRC_LEN + SIGNATURE_LEN
+
+# reasons a chunk of bytes is not a usable frame (stats counter names)
+GARBAGE = "garbage"
+TRUNCATED = "truncated"
+BAD_CRC = "bad_crc"
+BAD_SIGNATURE = "bad_signature"
+UNSIGNED_REJECTED = "unsigned_rejected"
+UNKNOWN_ID = "unknown_id"
+
+
+def load_dialect(name: str) -> ModuleType:
+    """The pymavlink MAVLink 2 dialect module ``pymavlink.dialects.v20.<name>``."""
+    if not name.isidentifier():
+        raise ConfigError(f"MAVLink dialect name {name!r} is not valid")
+    try:
+        return importlib.import_module(f"pymavlink.dialects.v20.{name}")
+    except ModuleNotFoundError as exc:
+        raise ConfigError(f"unknown MAVLink dialect {name!r} (pymavlink.dialects.v20.{name})") from exc
+
+
+def new_mavlink(source_system: int, source_component: int, dialect: str | ModuleType = "ardupilotmega") -> Any:
+    """A pymavlink ``MAVLink`` codec object (MAVLink 2) with the given ids.
+
+    Use it to build messages: ``mav.heartbeat_encode(...)``; pack with ``msg.pack(mav)``.
+    """
+    module = load_dialect(dialect) if isinstance(dialect, str) else dialect
+    for name, value in (("source_system", source_system), ("source_component", source_component)):
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255:
+            raise ConfigError(f"{name} must be an integer 0..255, got {value!r}")
+    mav = module.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+    mav.robust_parsing = True
+    return mav
+
+
+def frame_length(buf: bytes | bytearray | memoryview, offset: int = 0) -> int | None:
+    """Total length of the frame starting at ``buf[offset]`` (a magic byte), or None if
+    the header is not complete yet."""
+    magic = buf[offset]
+    avail = len(buf) - offset
+    if magic == MAGIC_V2:
+        if avail < 3:
+            return None
+        plen, iflags = buf[offset + 1], buf[offset + 2]
+        return HEADER_V2 + plen + CRC_LEN + (SIGNATURE_LEN if iflags & IFLAG_SIGNED else 0)
+    if avail < 2:
+        return None
+    return HEADER_V1 + buf[offset + 1] + CRC_LEN
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """One piece of input: a complete frame (``error`` None) or rejected bytes."""
+
+    data: bytes
+    error: str | None = None
+
+
+def split_frames(buf: bytes | bytearray | memoryview, final: bool = True) -> tuple[list[Chunk], int]:
+    """Split ``buf`` into frames.
+
+    Returns (chunks, consumed). Bytes before a magic byte become one GARBAGE chunk. With
+    ``final`` (a datagram / sample), an incomplete frame at the end is a TRUNCATED chunk;
+    without it (a stream), it is left unconsumed for the next call.
+    Frames with unknown incompat flags are GARBAGE.
+    """
+    chunks: list[Chunk] = []
+    i, n = 0, len(buf)
+    while i < n:
+        if buf[i] not in (MAGIC_V1, MAGIC_V2):
+            j = i + 1
+            while j < n and buf[j] not in (MAGIC_V1, MAGIC_V2):
+                j += 1
+            chunks.append(Chunk(bytes(buf[i:j]), GARBAGE))
+            i = j
+            continue
+        length = frame_length(buf, i)
+        if length is None or i + length > n:
+            if final:
+                chunks.append(Chunk(bytes(buf[i:n]), TRUNCATED))
+                i = n
+            break
+        frame = bytes(buf[i:i + length])
+        if frame[0] == MAGIC_V2 and frame[2] & ~IFLAG_SIGNED:
+            chunks.append(Chunk(frame, GARBAGE))
+        else:
+            chunks.append(Chunk(frame))
+        i += length
+    return chunks, i
+
+
+def classify_decode_error(frame: bytes, message: str) -> str:
+    """Counter name for a pymavlink ``MAVError`` raised while decoding ``frame``."""
+    text = message.lower()
+    if "crc" in text:
+        return BAD_CRC
+    if "signature" in text:
+        signed = frame[0] == MAGIC_V2 and bool(frame[2] & IFLAG_SIGNED)
+        return BAD_SIGNATURE if signed else UNSIGNED_REJECTED
+    if "length" in text or "unpack" in text:
+        return TRUNCATED
+    return GARBAGE
+
+
+def decode_frame(mav: Any, dialect: ModuleType, frame: bytes) -> tuple[Any | None, str | None]:
+    """Decode one complete frame with ``mav`` (checks CRC and, if set up, signature).
+
+    Returns (message, None) or (None, reason). Unknown message ids return
+    (MAVLink_unknown, UNKNOWN_ID) so a router can still forward them.
+    """
+    try:
+        msg = mav.decode(bytearray(frame))
+    except dialect.MAVError as exc:
+        return None, classify_decode_error(frame, str(exc.message))
+    except (struct.error, IndexError, ValueError, TypeError) as exc:  # pymavlink is not always tidy
+        return None, classify_decode_error(frame, str(exc))
+    if isinstance(msg, dialect.MAVLink_unknown):
+        return msg, UNKNOWN_ID
+    if isinstance(msg, dialect.MAVLink_bad_data):
+        return None, GARBAGE
+    return msg, None

@@ -1,0 +1,95 @@
+"""Zenoh key expressions of robustloc, in one place (DESIGN §5).
+
+Every key starts with a configurable ``prefix`` (default ``"robustloc"``); per-vehicle
+keys put the MAVLink system id (1..255) second: ``<prefix>/<vehicle>/...``.
+Functions validate their arguments and raise :class:`InputError` on a bad prefix or id.
+"""
+
+from __future__ import annotations
+
+from robustloc.errors import InputError
+
+DEFAULT_PREFIX = "robustloc"
+
+#: queryable names served by the service under ``<prefix>/service/<name>``
+SERVICE_QUERYABLES = ("state", "config", "health", "mission")
+
+_FORBIDDEN = set("*$?#")
+
+
+def check_prefix(prefix: str) -> str:
+    """Return ``prefix`` if it is a concrete Zenoh key (no wildcards, no empty chunk)."""
+    if not isinstance(prefix, str) or not prefix:
+        raise InputError(f"Zenoh key prefix must be a non-empty string, got {prefix!r}")
+    if _FORBIDDEN & set(prefix) or prefix.startswith("/") or prefix.endswith("/") or "//" in prefix:
+        raise InputError(f"Zenoh key prefix {prefix!r} must be a concrete key: no wildcards, no empty chunks")
+    return prefix
+
+
+def check_vehicle(vehicle: int) -> int:
+    """Return ``vehicle`` if it is a MAVLink system id (int, 1..255)."""
+    if isinstance(vehicle, bool) or not isinstance(vehicle, int) or not 1 <= vehicle <= 255:
+        raise InputError(f"vehicle must be a MAVLink system id in 1..255, got {vehicle!r}")
+    return vehicle
+
+
+def vehicle_root(prefix: str, vehicle: int) -> str:
+    """``<prefix>/<vehicle>``."""
+    return f"{check_prefix(prefix)}/{check_vehicle(vehicle)}"
+
+
+def mavlink_in(prefix: str, vehicle: int) -> str:
+    """Raw MAVLink frames *to* the vehicle (GCS/service -> vehicle), one frame per sample."""
+    return f"{vehicle_root(prefix, vehicle)}/mavlink/in"
+
+
+def mavlink_out(prefix: str, vehicle: int) -> str:
+    """Raw MAVLink frames *from* the vehicle (vehicle -> world), one frame per sample."""
+    return f"{vehicle_root(prefix, vehicle)}/mavlink/out"
+
+
+def bearing(prefix: str, vehicle: int) -> str:
+    """JSON :class:`~robustloc.bridges.messages.Bearing` from a sensor of ``vehicle``."""
+    return f"{vehicle_root(prefix, vehicle)}/bearing"
+
+
+def camera(prefix: str, vehicle: int) -> str:
+    """Encoded camera frames (see :func:`robustloc.bridges.vision.encode_frame`)."""
+    return f"{vehicle_root(prefix, vehicle)}/camera"
+
+
+def estimate(prefix: str) -> str:
+    """JSON :class:`~robustloc.bridges.messages.Estimate` from the service."""
+    return f"{check_prefix(prefix)}/estimate"
+
+
+def plan(prefix: str) -> str:
+    """JSON :class:`~robustloc.bridges.messages.Plan` from the service."""
+    return f"{check_prefix(prefix)}/plan"
+
+
+def diagnostics(prefix: str) -> str:
+    """JSON :class:`~robustloc.bridges.messages.Diagnostics` (service and bridges)."""
+    return f"{check_prefix(prefix)}/diagnostics"
+
+
+def service_queryable(prefix: str, name: str) -> str:
+    """``<prefix>/service/<name>`` for ``name`` in :data:`SERVICE_QUERYABLES`."""
+    if name not in SERVICE_QUERYABLES:
+        raise InputError(f"unknown service queryable {name!r}; expected one of {SERVICE_QUERYABLES}")
+    return f"{check_prefix(prefix)}/service/{name}"
+
+
+def sim_truth(prefix: str) -> str:
+    """Ground truth from the simulator, for evaluation only (the service never reads it)."""
+    return f"{check_prefix(prefix)}/sim/truth"
+
+
+def liveliness_service(prefix: str) -> str:
+    """Liveliness token announcing the service."""
+    return f"{check_prefix(prefix)}/liveliness/service"
+
+
+def liveliness_vehicle(prefix: str, vehicle: int) -> str:
+    """Liveliness token announcing one vehicle."""
+    return f"{check_prefix(prefix)}/liveliness/vehicle/{check_vehicle(vehicle)}"

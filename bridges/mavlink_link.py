@@ -1,0 +1,317 @@
+"""A MAVLink 2 link to one vehicle, carried over Zenoh (DESIGN §5, issue 4 §2).
+
+Keys: ``<prefix>/<vehicle>/mavlink/out`` carries frames from the vehicle,
+``<prefix>/<vehicle>/mavlink/in`` frames to it. A link with ``side="vehicle"``
+publishes on ``/out`` and listens on ``/in``; ``side="gcs"`` (ground station, service)
+does the opposite. Each Zenoh sample is one raw MAVLink frame, so CRC and signature
+survive the hop (as bluerobotics/mavlink-server's raw driver and zenoh-plugin-mavlink do).
+
+Incoming samples are copied off the Zenoh thread into a bounded queue; one worker
+thread per link decodes them with the link's own pymavlink parser and hands each good
+message to the callbacks (on the worker thread: keep them quick) and to the queue read
+by :meth:`MavlinkLink.recv`. Bad frames are counted in :attr:`MavlinkLink.stats` and
+dropped; the link keeps working.
+
+    with MavlinkLink(session, 1, side="gcs", source_system=255, source_component=190) as link:
+        link.send(link.mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+        msg = link.recv(timeout=1.0)
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import zenoh
+
+from robustloc.bridges import keys
+from robustloc.bridges.framing import (
+    BAD_CRC, BAD_SIGNATURE, GARBAGE, TRUNCATED, UNKNOWN_ID, UNSIGNED_REJECTED,
+    decode_frame, load_dialect, new_mavlink, split_frames,
+)
+from robustloc.bridges.signing import LinkSigner, SigningConfig
+from robustloc.errors import InputError, TransportError
+
+logger = logging.getLogger(__name__)
+
+SIDES = ("vehicle", "gcs")
+
+__all__ = ["MavlinkLink", "new_mavlink", "mav", "SIDES"]
+
+MessageCallback = Callable[[Any], None]
+
+
+def mav(source_system: int, source_component: int, dialect: str = "ardupilotmega") -> Any:
+    """Alias of :func:`new_mavlink`: a pymavlink MAVLink 2 codec for building messages."""
+    return new_mavlink(source_system, source_component, dialect)
+
+
+class MavlinkLink:
+    """MAVLink 2 over Zenoh for one vehicle.
+
+    session: an open ``zenoh.Session`` (not closed by the link). vehicle: MAVLink
+    system id of the vehicle (key ``<prefix>/<vehicle>/...``). side: "vehicle" or "gcs".
+    source_system / source_component: ids put in frames this link sends.
+    dialect: pymavlink v20 dialect name. signing: optional :class:`SigningConfig`.
+    queue_size: bound of the inbound and recv queues (oldest recv entry dropped when full).
+    """
+
+    COUNTERS = ("received", "sent", "sent_raw", BAD_CRC, BAD_SIGNATURE, UNSIGNED_REJECTED, UNKNOWN_ID,
+                TRUNCATED, GARBAGE, "dropped", "overflow", "callback_errors")
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        vehicle: int,
+        *,
+        side: str,
+        prefix: str = keys.DEFAULT_PREFIX,
+        source_system: int,
+        source_component: int,
+        dialect: str = "ardupilotmega",
+        signing: SigningConfig | None = None,
+        queue_size: int = 1000,
+    ) -> None:
+        if side not in SIDES:
+            raise InputError(f"side must be one of {SIDES}, got {side!r}")
+        if not isinstance(queue_size, int) or queue_size < 1:
+            raise InputError(f"queue_size must be a positive integer, got {queue_size!r}")
+        self.vehicle = keys.check_vehicle(vehicle)
+        self.prefix = keys.check_prefix(prefix)
+        self.side = side
+        self.dialect = load_dialect(dialect)
+        self._mav = new_mavlink(source_system, source_component, self.dialect)
+        self._codec_lock = threading.Lock()
+        self._pub_lock = threading.Lock()
+        self._send_lock = threading.Lock()
+        self._signer = LinkSigner(signing, self._mav, self.dialect) if signing is not None else None
+
+        out_key, in_key = keys.mavlink_out(prefix, vehicle), keys.mavlink_in(prefix, vehicle)
+        self.tx_key, self.rx_key = (out_key, in_key) if side == "vehicle" else (in_key, out_key)
+
+        self._stats = dict.fromkeys(self.COUNTERS, 0)
+        self._stats_lock = threading.Lock()
+        self._callbacks: list[MessageCallback] = []
+        self._inbox: queue.Queue[bytes | None] = queue.Queue(maxsize=queue_size)
+        self._messages: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self._closed = threading.Event()
+        self._matched = threading.Event()
+
+        try:
+            self._publisher = session.declare_publisher(self.tx_key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
+            self._matching_listener = self._publisher.declare_matching_listener(self._on_matching)
+            if self._publisher.matching_status.matching:
+                self._matched.set()
+            self._subscriber = session.declare_subscriber(self.rx_key, self._on_sample)
+        except zenoh.ZError as exc:
+            if self._signer is not None:
+                self._signer.close()
+            raise TransportError(f"cannot declare MAVLink keys for vehicle {vehicle}: {exc}") from exc
+        self._worker = threading.Thread(target=self._run, name=f"mavlink-link-{side}-{vehicle}", daemon=True)
+        self._worker.start()
+        logger.info("MAVLink link %s for vehicle %d: tx %s rx %s (sys %d comp %d, signing %s)", side, vehicle,
+                    self.tx_key, self.rx_key, source_system, source_component, "on" if signing else "off")
+
+    # ------------------------------------------------------------ public API
+
+    @property
+    def mav(self) -> Any:
+        """The link's pymavlink codec: build messages with ``link.mav.<name>_encode(...)``."""
+        return self._mav
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Copy of the counters (received, sent, bad_crc, bad_signature, unknown_id, ...)."""
+        with self._stats_lock:
+            return dict(self._stats)
+
+    @property
+    def signing_timestamp(self) -> int | None:
+        """Current signing timestamp (10 us since 2015), None without signing."""
+        return None if self._signer is None else self._signer.timestamp
+
+    def add_callback(self, fn: MessageCallback) -> None:
+        """Call ``fn(msg)`` for every good message, on the link's worker thread (keep it quick)."""
+        if not callable(fn):
+            raise InputError(f"callback must be callable, got {fn!r}")
+        self._callbacks.append(fn)
+
+    def remove_callback(self, fn: MessageCallback) -> None:
+        if fn in self._callbacks:
+            self._callbacks.remove(fn)
+
+    def pack(self, msg: Any) -> bytes:
+        """The MAVLink 2 frame of ``msg`` with this link's ids (signed if signing is on)."""
+        if not hasattr(msg, "pack"):
+            raise InputError(f"expected a pymavlink MAVLink_message, got {type(msg).__name__}")
+        with self._codec_lock:
+            if self._signer is not None:
+                self._signer.before_send()
+            frame = bytes(msg.pack(self._mav))
+            self._mav.seq = (self._mav.seq + 1) % 256
+        return frame
+
+    def send(self, msg: Any) -> bytes:
+        """Pack ``msg`` (MAVLink 2, signed if configured), publish it; returns the frame."""
+        with self._send_lock:  # pack + publish in one step: signed timestamps leave in order
+            frame = self.pack(msg)
+            self._put(frame)
+        self._count("sent")
+        return frame
+
+    def send_raw(self, frame: bytes | bytearray | memoryview) -> None:
+        """Publish ``frame`` unchanged as one sample (routers, tests)."""
+        if not isinstance(frame, (bytes, bytearray, memoryview)):
+            raise InputError(f"send_raw expects bytes, got {type(frame).__name__}")
+        self._put(bytes(frame))
+        self._count("sent_raw")
+
+    def recv(self, timeout: float | None = None) -> Any | None:
+        """Next good message, or None after ``timeout`` s (None = wait forever) or on close."""
+        if self._closed.is_set() and self._messages.empty():
+            return None
+        try:
+            msg = self._messages.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        return msg
+
+    def recv_match(self, type: str | tuple[str, ...] | None = None, timeout: float = 1.0,
+                   condition: Callable[[Any], bool] | None = None) -> Any | None:
+        """Next message whose type is ``type`` (and ``condition(msg)``), within ``timeout`` s;
+        other messages are discarded."""
+        types = (type,) if isinstance(type, str) else type
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            msg = self.recv(timeout=left)
+            if msg is None:
+                if self._closed.is_set():
+                    return None
+                continue
+            if (types is None or msg.get_type() in types) and (condition is None or condition(msg)):
+                return msg
+        return None
+
+    def __iter__(self) -> Iterator[Any]:
+        """Iterate over messages until the link is closed."""
+        while not self._closed.is_set():
+            msg = self.recv(timeout=0.5)
+            if msg is not None:
+                yield msg
+
+    def wait_for_peer(self, timeout: float) -> bool:
+        """Wait until some subscriber matches this link's publisher (True) or ``timeout`` s pass."""
+        return self._matched.wait(timeout)
+
+    def close(self) -> None:
+        """Undeclare the Zenoh entities, stop the worker, persist the signing timestamp."""
+        if self._closed.is_set():
+            return
+        with self._pub_lock:
+            self._closed.set()
+            for entity in (self._subscriber, self._matching_listener, self._publisher):
+                try:
+                    entity.undeclare()
+                except (zenoh.ZError, RuntimeError) as exc:  # session already closed / entity busy
+                    logger.debug("undeclare failed: %s", exc)
+        try:
+            self._inbox.put_nowait(None)
+        except queue.Full:
+            pass
+        self._worker.join(timeout=5.0)
+        if self._signer is not None:
+            with self._codec_lock:
+                self._signer.close()
+        logger.info("MAVLink link %s for vehicle %d closed: %s", self.side, self.vehicle, self.stats)
+
+    def __enter__(self) -> "MavlinkLink":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"MavlinkLink(vehicle={self.vehicle}, side={self.side!r}, tx={self.tx_key!r}, rx={self.rx_key!r})"
+
+    # ------------------------------------------------------------ internals
+
+    def _count(self, name: str, n: int = 1) -> None:
+        with self._stats_lock:
+            self._stats[name] = self._stats.get(name, 0) + n
+
+    def _put(self, frame: bytes) -> None:
+        with self._pub_lock:
+            if self._closed.is_set():
+                raise TransportError(f"{self!r} is closed")
+            try:
+                self._publisher.put(frame)
+            except zenoh.ZError as exc:
+                raise TransportError(f"cannot publish on {self.tx_key}: {exc}") from exc
+
+    def _on_matching(self, status: Any) -> None:
+        if status.matching:
+            self._matched.set()
+        else:
+            self._matched.clear()
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Zenoh thread: copy the bytes and return
+        try:
+            self._inbox.put_nowait(sample.payload.to_bytes())
+        except queue.Full:
+            self._count("dropped")
+
+    def _run(self) -> None:
+        wake = 1.0 if self._signer is None else min(1.0, self._signer.config.persist_interval)
+        while True:
+            try:
+                data = self._inbox.get(timeout=wake)
+            except queue.Empty:
+                data = b""
+            if data is None:
+                return
+            if data:
+                self._handle(data)
+            if self._signer is not None:
+                with self._codec_lock:
+                    self._signer.maybe_persist()
+
+    def _handle(self, data: bytes) -> None:
+        chunks, _ = split_frames(data, final=True)
+        for chunk in chunks:
+            if chunk.error is not None:
+                self._reject(chunk.error, chunk.data)
+                continue
+            with self._codec_lock:
+                msg, error = decode_frame(self._mav, self.dialect, chunk.data)
+            if error is not None:
+                self._reject(error, chunk.data)
+                continue
+            self._count("received")
+            self._deliver(msg)
+
+    def _reject(self, reason: str, frame: bytes) -> None:
+        self._count(reason)
+        logger.debug("link %s/%d dropped %d bytes: %s", self.side, self.vehicle, len(frame), reason)
+
+    def _deliver(self, msg: Any) -> None:
+        for fn in list(self._callbacks):
+            try:
+                fn(msg)
+            except Exception:  # a user callback must not kill the link
+                self._count("callback_errors")
+                logger.exception("MAVLink callback %r failed on %s", fn, msg.get_type())
+        while True:
+            try:
+                self._messages.put_nowait(msg)
+                return
+            except queue.Full:
+                try:
+                    self._messages.get_nowait()
+                    self._count("overflow")
+                except queue.Empty:
+                    pass

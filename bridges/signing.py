@@ -1,0 +1,248 @@
+"""MAVLink 2 message signing for one link (MAVLink signing guide; pymavlink ``setup_signing``).
+
+The secret is a 32-byte key in a file that only its owner may read (mode 0600 or
+0400; anything readable or writable by group/others raises :class:`SecurityError`).
+The file holds either the 32 raw bytes or 64 hex digits. The signing timestamp
+(units of 10 us since 2015-01-01 00:00 UTC) is persisted beside the key in
+``<key>.timestamp``: at least every ``persist_interval`` seconds and on close; on start
+the link uses ``max(clock, saved)`` so it never reuses a timestamp after a restart or a
+clock jump backwards.
+
+The key never appears in logs, reprs or exception messages; only its path does.
+"""
+
+from __future__ import annotations
+
+import binascii
+import hashlib
+import logging
+import os
+import secrets
+import stat
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any
+
+from robustloc.errors import ConfigError, SecurityError
+
+logger = logging.getLogger(__name__)
+
+KEY_LENGTH = 32
+#: 2015-01-01T00:00:00Z, the MAVLink signing epoch, in Unix seconds
+SIGNING_EPOCH = 1420070400
+TIMESTAMP_SUFFIX = ".timestamp"
+
+
+def clock_timestamp(now: float | None = None) -> int:
+    """MAVLink signing timestamp of Unix time ``now`` (s): 10 us units since 2015-01-01."""
+    now = time.time() if now is None else now
+    return int(max(now - SIGNING_EPOCH, 0.0) * 100_000)
+
+
+@dataclass(frozen=True)
+class SigningConfig:
+    """Signing policy of one link.
+
+    key_file: path of the 32-byte secret (mode 0600). link_id: 0..255, MAVLink link id
+    put in outgoing signatures. allow_unsigned: message names (e.g. "HEARTBEAT",
+    "RADIO_STATUS") accepted without a valid signature; default none.
+    timestamp_file: where the timestamp is persisted (default ``<key_file>.timestamp``).
+    persist_interval: s between timestamp saves (<= 60).
+    sign_outgoing: sign what this link sends.
+    """
+
+    key_file: str
+    link_id: int = 0
+    allow_unsigned: frozenset[str] = field(default_factory=frozenset)
+    timestamp_file: str | None = None
+    persist_interval: float = 30.0
+    sign_outgoing: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "key_file", os.fspath(self.key_file))
+        if isinstance(self.link_id, bool) or not isinstance(self.link_id, int) or not 0 <= self.link_id <= 255:
+            raise ConfigError(f"signing link_id must be an integer 0..255, got {self.link_id!r}")
+        if isinstance(self.allow_unsigned, str):
+            raise ConfigError("allow_unsigned must be a collection of message names, not one string")
+        object.__setattr__(self, "allow_unsigned", frozenset(n.upper() for n in self.allow_unsigned))
+        if self.timestamp_file is None:
+            object.__setattr__(self, "timestamp_file", self.key_file + TIMESTAMP_SUFFIX)
+        else:
+            object.__setattr__(self, "timestamp_file", os.fspath(self.timestamp_file))
+        if not 0.0 < float(self.persist_interval) <= 60.0:
+            raise ConfigError(f"persist_interval must be in (0, 60] s, got {self.persist_interval!r}")
+
+
+def check_key_file_mode(path: str) -> None:
+    """Raise :class:`SecurityError` unless ``path`` is a regular file readable by its owner only."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError as exc:
+        raise SecurityError(f"signing key file {path!r} does not exist") from exc
+    except OSError as exc:
+        raise SecurityError(f"cannot stat signing key file {path!r}: {exc.strerror}") from exc
+    if not stat.S_ISREG(st.st_mode):
+        raise SecurityError(f"signing key file {path!r} is not a regular file")
+    if st.st_mode & 0o077:
+        raise SecurityError(
+            f"signing key file {path!r} has mode {stat.S_IMODE(st.st_mode):04o}; it must be 0600 "
+            f"(chmod 600 {path})"
+        )
+
+
+def load_key(path: str) -> bytes:
+    """Read the 32-byte key from ``path`` (raw bytes or 64 hex digits) after the mode check."""
+    check_key_file_mode(path)
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(4096)
+    except OSError as exc:
+        raise SecurityError(f"cannot read signing key file {path!r}: {exc.strerror}") from exc
+    if len(data) == KEY_LENGTH:
+        return bytes(data)
+    text = data.strip()
+    if len(text) == 2 * KEY_LENGTH:
+        try:
+            return binascii.unhexlify(text)
+        except (binascii.Error, ValueError):
+            pass
+    # do not echo the content: it may be (part of) a secret
+    raise SecurityError(
+        f"signing key file {path!r} must hold {KEY_LENGTH} raw bytes or {2 * KEY_LENGTH} hex digits "
+        f"(found {len(data)} bytes)"
+    )
+
+
+def key_from_passphrase(passphrase: str) -> bytes:
+    """The 32-byte key MAVProxy's ``signing key <passphrase>`` / ``signing setup`` uses: SHA-256 of the ASCII text."""
+    try:
+        return hashlib.sha256(passphrase.encode("ascii")).digest()
+    except UnicodeEncodeError as exc:
+        raise SecurityError("signing passphrase must be ASCII (as MAVProxy requires)") from exc
+
+
+def write_key_file(path: str, key: bytes, *, overwrite: bool = False) -> str:
+    """Write ``key`` (32 bytes) to ``path`` with mode 0600; returns the path."""
+    if len(key) != KEY_LENGTH:
+        raise SecurityError(f"signing key must be {KEY_LENGTH} bytes")
+    path = os.fspath(path)
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+    try:
+        fd = os.open(path, flags, 0o600)
+    except FileExistsError as exc:
+        raise SecurityError(f"signing key file {path!r} already exists") from exc
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(key)
+    os.chmod(path, 0o600)
+    logger.info("wrote signing key file %s", path)
+    return path
+
+
+def generate_key_file(path: str, *, overwrite: bool = False) -> str:
+    """Write a fresh random 32-byte key to ``path`` with mode 0600 and return the path."""
+    return write_key_file(path, secrets.token_bytes(KEY_LENGTH), overwrite=overwrite)
+
+
+def read_saved_timestamp(path: str) -> int:
+    """The timestamp saved at ``path``, or 0 if there is none or it is unreadable."""
+    try:
+        with open(path, encoding="ascii") as fh:
+            return max(int(fh.read().strip() or 0), 0)
+    except FileNotFoundError:
+        return 0
+    except (OSError, ValueError) as exc:
+        logger.warning("ignoring unreadable signing timestamp file %s: %s", path, exc)
+        return 0
+
+
+def write_saved_timestamp(path: str, timestamp: int) -> None:
+    """Atomically write ``timestamp`` to ``path`` (mode 0600)."""
+    tmp = f"{path}.tmp.{os.getpid()}.{threading.get_ident()}"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="ascii") as fh:
+        fh.write(f"{int(timestamp)}\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def message_ids(dialect: ModuleType, names: Iterable[str]) -> frozenset[int]:
+    """MAVLink message ids of ``names`` in ``dialect``; unknown names raise ConfigError."""
+    ids = set()
+    for name in names:
+        msgid = getattr(dialect, f"MAVLINK_MSG_ID_{name.upper()}", None)
+        if not isinstance(msgid, int):
+            raise ConfigError(f"allow_unsigned names unknown MAVLink message {name!r}")
+        ids.add(msgid)
+    return frozenset(ids)
+
+
+class _Secret(bytes):
+    """bytes whose repr/str never shows the content."""
+
+    def __repr__(self) -> str:
+        return "<secret>"
+
+    __str__ = __repr__
+
+
+class LinkSigner:
+    """Signing state attached to one pymavlink ``MAVLink`` object.
+
+    Call :meth:`before_send` before packing each message (raises the timestamp to the
+    clock), :meth:`maybe_persist` periodically, :meth:`close` at the end. Thread-safety is
+    the caller's (the link holds its lock around codec use).
+    """
+
+    def __init__(self, config: SigningConfig, mav: Any, dialect: ModuleType) -> None:
+        self.config = config
+        key = _Secret(load_key(config.key_file))
+        self._allowed_ids = message_ids(dialect, config.allow_unsigned)
+        saved = read_saved_timestamp(config.timestamp_file)  # type: ignore[arg-type]
+        initial = max(clock_timestamp(), saved + 1)
+        self._mav = mav
+        mav.signing.secret_key = key
+        mav.signing.sign_outgoing = config.sign_outgoing
+        mav.signing.link_id = config.link_id
+        mav.signing.timestamp = initial
+        mav.signing.allow_unsigned_callback = self._allow_unsigned
+        self._last_persist = time.monotonic()
+        self._closed = False
+        logger.info("MAVLink signing on (key file %s, link_id %d, allow unsigned: %s, timestamp %d)",
+                    config.key_file, config.link_id, sorted(config.allow_unsigned) or "none", initial)
+        self.persist()
+
+    def _allow_unsigned(self, mav: Any, msgid: int) -> bool:
+        return msgid in self._allowed_ids
+
+    @property
+    def timestamp(self) -> int:
+        return int(self._mav.signing.timestamp)
+
+    def before_send(self) -> None:
+        """Keep the outgoing timestamp at least the clock (pymavlink only adds 1 per frame)."""
+        sig = self._mav.signing
+        sig.timestamp = max(sig.timestamp, clock_timestamp())
+
+    def persist(self) -> None:
+        """Save the current timestamp beside the key."""
+        try:
+            write_saved_timestamp(self.config.timestamp_file, self.timestamp)  # type: ignore[arg-type]
+        except OSError as exc:
+            logger.warning("cannot save signing timestamp to %s: %s", self.config.timestamp_file, exc)
+        self._last_persist = time.monotonic()
+
+    def maybe_persist(self) -> None:
+        if time.monotonic() - self._last_persist >= self.config.persist_interval:
+            self.persist()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.persist()
+
+    def __repr__(self) -> str:
+        return f"LinkSigner(key_file={self.config.key_file!r}, link_id={self.config.link_id})"

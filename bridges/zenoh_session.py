@@ -1,0 +1,146 @@
+"""One way to build and open a Zenoh session for every robustloc process (DESIGN §5).
+
+Defaults: peer mode, multicast scouting off, explicit endpoints only, so a process
+talks to nothing it was not told about. ``listen``/``connect`` take Zenoh locators
+such as ``tcp/127.0.0.1:7447``. A zenoh JSON5 file (``--zenoh-config`` or the
+``ZENOH_CONFIG`` environment variable) *replaces* these defaults entirely; use it for
+client/router mode, TLS and access control across machines.
+
+    settings = ZenohSettings(listen=("tcp/127.0.0.1:7447",))
+    with open_session(settings) as session:
+        session.put("robustloc/hello", b"hi")
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+
+import zenoh
+
+from robustloc.errors import ConfigError, TransportError
+
+logger = logging.getLogger(__name__)
+
+ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
+MODES = ("peer", "client", "router")
+
+
+def _check_endpoints(name: str, endpoints: Sequence[str]) -> tuple[str, ...]:
+    if isinstance(endpoints, str):
+        endpoints = (endpoints,)
+    out = []
+    for ep in endpoints:
+        if not isinstance(ep, str) or "/" not in ep or ep.startswith("/"):
+            raise ConfigError(f"zenoh {name} endpoint {ep!r} is not a locator like 'tcp/127.0.0.1:7447'")
+        out.append(ep)
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How to open a Zenoh session.
+
+    mode: "peer" | "client" | "router". listen / connect: Zenoh locators.
+    config_file: path of a zenoh JSON5 config that replaces all other fields.
+    multicast_scouting: enable UDP multicast discovery (off by default).
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None
+    multicast_scouting: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
+        object.__setattr__(self, "listen", _check_endpoints("listen", self.listen))
+        object.__setattr__(self, "connect", _check_endpoints("connect", self.connect))
+        if self.config_file is not None and not isinstance(self.config_file, str):
+            object.__setattr__(self, "config_file", os.fspath(self.config_file))
+
+    @classmethod
+    def from_env(cls, env: Mapping[str, str] | None = None, **overrides: object) -> "ZenohSettings":
+        """Settings from ``overrides``, with ``config_file`` taken from ``ZENOH_CONFIG``
+        when it is set and no explicit ``config_file`` override is given."""
+        env = os.environ if env is None else env
+        fields = dict(overrides)
+        if fields.get("config_file") is None and env.get(ZENOH_CONFIG_ENV):
+            fields["config_file"] = env[ZENOH_CONFIG_ENV]
+        return cls(**fields)  # type: ignore[arg-type]
+
+    def with_listen(self, *endpoints: str) -> "ZenohSettings":
+        return replace(self, listen=tuple(endpoints))
+
+    def with_connect(self, *endpoints: str) -> "ZenohSettings":
+        return replace(self, connect=tuple(endpoints))
+
+
+def make_config(settings: ZenohSettings) -> zenoh.Config:
+    """Build the :class:`zenoh.Config` for ``settings``; raises :class:`ConfigError`."""
+    if settings.config_file is not None:
+        if not os.path.isfile(settings.config_file):
+            raise ConfigError(f"zenoh config file {settings.config_file!r} does not exist")
+        try:
+            return zenoh.Config.from_file(settings.config_file)
+        except (zenoh.ZError, ValueError, OSError) as exc:
+            raise ConfigError(f"zenoh config file {settings.config_file!r} is invalid: {exc}") from exc
+    conf = zenoh.Config()
+    try:
+        conf.insert_json5("mode", json.dumps(settings.mode))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+        conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    except (zenoh.ZError, ValueError) as exc:
+        raise ConfigError(f"invalid zenoh settings {settings}: {exc}") from exc
+    return conf
+
+
+def open_session(settings: ZenohSettings | None = None) -> zenoh.Session:
+    """Open a Zenoh session (use as ``with open_session(s) as session:``).
+
+    Raises :class:`TransportError` if Zenoh refuses (port in use, bad locator, ...).
+    """
+    settings = settings or ZenohSettings()
+    conf = make_config(settings)
+    try:
+        session = zenoh.open(conf)
+    except (zenoh.ZError, ValueError, OSError) as exc:
+        raise TransportError(f"cannot open zenoh session ({settings}): {exc}") from exc
+    logger.info("zenoh session %s open (mode=%s listen=%s connect=%s config=%s)",
+                session.zid(), settings.mode, list(settings.listen), list(settings.connect), settings.config_file)
+    return session
+
+
+# ---------------------------------------------------------------- CLI helpers
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--zenoh-mode/--zenoh-listen/--zenoh-connect/--zenoh-config`` to ``parser``."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--zenoh-mode", choices=MODES, default="peer", help="zenoh mode (default: peer)")
+    group.add_argument("--zenoh-listen", action="append", default=[], metavar="LOCATOR",
+                       help="listen on a locator, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    group.add_argument("--zenoh-connect", action="append", default=[], metavar="LOCATOR",
+                       help="connect to a locator, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    group.add_argument("--zenoh-config", default=None, metavar="FILE",
+                       help=f"zenoh JSON5 config replacing the options above (default: ${ZENOH_CONFIG_ENV})")
+    group.add_argument("--zenoh-multicast-scouting", action="store_true",
+                       help="enable zenoh UDP multicast scouting (off by default)")
+
+
+def settings_from_args(args: argparse.Namespace, env: Mapping[str, str] | None = None) -> ZenohSettings:
+    """ZenohSettings from arguments added by :func:`add_zenoh_arguments`."""
+    return ZenohSettings.from_env(
+        env,
+        mode=getattr(args, "zenoh_mode", "peer") or "peer",
+        listen=tuple(getattr(args, "zenoh_listen", None) or ()),
+        connect=tuple(getattr(args, "zenoh_connect", None) or ()),
+        config_file=getattr(args, "zenoh_config", None),
+        multicast_scouting=bool(getattr(args, "zenoh_multicast_scouting", False)),
+    )

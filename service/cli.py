@@ -1,0 +1,150 @@
+"""``robustloc serve``, ``robustloc replay``, ``robustloc demo``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from robustloc.errors import ConfigError, RobustlocError
+
+log = logging.getLogger(__name__)
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--criterion", help="design criterion, e.g. posterior-d, uncertainty-d, identification-d")
+    p.add_argument("--candidates", type=int, help="candidate headings per plan (default 360)")
+    p.add_argument("--estimator", choices=("graph", "implicit"), help="estimator (default graph)")
+    p.add_argument("--max-steps", type=int, dest="max_steps", help="steps per vehicle (0 = unlimited)")
+    p.add_argument("--no-guard", action="store_const", const=False, dest="guard", help="turn the trap guard off")
+
+
+def register(sub: Any) -> None:
+    from robustloc.bridges.zenoh_session import add_zenoh_arguments
+
+    p = sub.add_parser("serve", help="run the estimation service (the daemon)")
+    p.add_argument("--config", help="service TOML file (every key has a default; see README)")
+    p.add_argument("--journal", help="SQLite journal path")
+    p.add_argument("--vehicle", type=int, action="append", dest="vehicles", help="vehicle system id (repeatable)")
+    p.add_argument("--prefix", help="Zenoh key prefix (default robustloc)")
+    p.add_argument("--scenario", help="noise-model preset or TOML (default paper-2016)")
+    p.add_argument("--signing-key", dest="signing_key", help="MAVLink 2 key file (mode 0600)")
+    _add_common(p)
+    add_zenoh_arguments(p)
+    p.set_defaults(func=run_serve)
+
+    r = sub.add_parser("replay", help="recompute the estimates of a journal offline and print them")
+    r.add_argument("journal", help="journal file written by serve/demo")
+    r.add_argument("--config", help="service TOML file the journal was written with (noise model)")
+    r.add_argument("--every", type=int, default=10, help="print every N-th estimate (default 10)")
+    r.add_argument("--json", action="store_true", help="print one JSON object per estimate")
+    r.set_defaults(func=run_replay)
+
+    d = sub.add_parser("demo", help="SITL rover + service on loopback Zenoh: the paper-2016 mission")
+    d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    d.add_argument("--camera", action="store_true", help="bearings from the camera through the OpenCV bridge")
+    d.add_argument("--steps", type=int, default=120, help="mission steps (default 120)")
+    d.add_argument("--seed", type=int, default=1, help="SITL noise seed (default 1)")
+    d.add_argument("--scenario", default="paper-2016", help="scenario preset or TOML (default paper-2016)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+    _add_common(d)
+    d.set_defaults(func=run_demo)
+
+
+def _overrides(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, Any]:
+    out = {}
+    for n in names:
+        v = getattr(args, n, None)
+        if v is not None:
+            out[n] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    from robustloc.service.config import load_config
+    from robustloc.service.daemon import Service
+
+    over = _overrides(args, ("journal", "vehicles", "prefix", "scenario", "signing_key", "criterion",
+                             "candidates", "estimator", "max_steps", "guard"))
+    if args.zenoh_listen:
+        over["zenoh_listen"] = tuple(args.zenoh_listen)
+    if args.zenoh_connect:
+        over["zenoh_connect"] = tuple(args.zenoh_connect)
+    if args.zenoh_config:
+        over["zenoh_config"] = args.zenoh_config
+    if args.zenoh_mode != "peer":
+        over["zenoh_mode"] = args.zenoh_mode
+    config = load_config(args.config, over)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        with Service(config) as svc:
+            print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
+                  f"criterion {config.criterion}, journal {config.journal}", flush=True)
+            while not stop.wait(0.2):
+                if svc.error is not None:
+                    raise RobustlocError(f"worker died: {svc.error}")
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    print("robustloc serve: stopped cleanly", flush=True)
+    return 0
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    from robustloc.service.config import load_config
+    from robustloc.service.core import replay_events
+    from robustloc.service.journal import open_existing
+
+    config = load_config(args.config, {"journal": args.journal})
+    with open_existing(args.journal) as journal:
+        events = list(journal.events())
+    _est, snaps = replay_events(events, config)
+    if not snaps:
+        print(f"{args.journal}: {len(events)} events, no bearing")
+        return 0
+    every = max(1, args.every)
+    if not args.json:
+        print(f"{'update':>6} {'bearings':>8} {'source x':>10} {'source y':>10} {'sigma_max':>10}  state")
+    for i, s in enumerate(snaps):
+        if i % every and i != len(snaps) - 1:
+            continue
+        sig = None
+        if s.source_cov is not None:
+            import numpy as np
+            sig = math.sqrt(max(float(np.linalg.eigvalsh(s.source_cov)[-1]), 0.0))
+        if args.json:
+            print(json.dumps({"update": s.step, "bearings": s.bearings, "observable": s.observable,
+                              "source": None if s.source is None else [float(c) for c in s.source],
+                              "sigma_max": sig, "reason": s.reason}))
+        else:
+            src = ("-", "-") if s.source is None else (f"{s.source[0]:.5f}", f"{s.source[1]:.5f}")
+            print(f"{s.step:>6} {s.bearings:>8} {src[0]:>10} {src[1]:>10} "
+                  f"{'-' if sig is None else f'{sig:.5f}':>10}  {'observable' if s.observable else s.reason}")
+    return 0
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from robustloc.service.demo import DemoOptions, run_demo_mission
+
+    opts = DemoOptions(out=Path(args.out), camera=args.camera, steps=args.steps, seed=args.seed,
+                       scenario=args.scenario, criterion=args.criterion or "posterior-d",
+                       candidates=args.candidates or 360, estimator=args.estimator or "graph",
+                       guard=True if args.guard is None else args.guard, quiet=args.quiet,
+                       timeout=args.timeout)
+    result = run_demo_mission(opts)
+    print(result.table())
+    return 0 if result.completed else 1

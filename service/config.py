@@ -1,0 +1,224 @@
+"""Service configuration: one frozen dataclass, a TOML file, CLI overrides.
+
+Every key has a default; the README lists them all. A TOML file (read with
+``tomllib``) may set any key under ``[service]`` and the Zenoh keys under ``[zenoh]``::
+
+    [service]
+    vehicles = [1]
+    criterion = "posterior-d"
+    journal = "journal.db"
+
+    [zenoh]
+    listen = ["tcp/127.0.0.1:7447"]
+
+Unknown keys are warned about (and listed in :attr:`ServiceConfig.warnings`), wrong
+types and out-of-range values raise :class:`robustloc.errors.ConfigError` with one
+clear line. Three keys can change at run time through the ``service/config``
+queryable: ``criterion``, ``candidates``, ``step`` (plus ``refine``, ``guard``,
+``max_steps``, ``covariance_budget``), see :data:`RUNTIME_KEYS`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from robustloc.errors import ConfigError, InputError
+
+log = logging.getLogger(__name__)
+
+ESTIMATORS = ("graph", "implicit")
+RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget")
+ZENOH_KEYS = ("mode", "listen", "connect", "config_file")
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """All settings of ``robustloc serve`` (units in the names' docs; see README table)."""
+
+    prefix: str = "robustloc"               # Zenoh key prefix
+    vehicles: tuple[int, ...] = (1,)        # MAVLink system ids of the vehicles to drive
+    scenario: str = "paper-2016"            # noise model and step defaults (never the truth)
+    criterion: str = "posterior-d"          # <family>-<name>, see graphs.criteria
+    candidates: int = 360                   # candidate headings per plan
+    refine: bool = True                     # local refinement around the best candidate
+    guard: bool = True                      # TrapGuard on uncertainty/posterior criteria
+    step: float = 0.0                       # m per step; 0 = the scenario's step
+    estimator: str = "graph"                # "graph" (iSAM2) or "implicit" (pseudo-linear)
+    lag: int = 50                           # fixed-lag window of the graph, updates
+    max_steps: int = 120                    # per vehicle; 0 = no step budget
+    covariance_budget: float = 0.0          # m; stop when sqrt(lambda_max(Sigma_s)) <= this; 0 = off
+    arrival_tolerance: float = 0.0          # m; 0 = 10 % of the step
+    arrival_timeout: float = 10.0           # s wall before a target is re-sent
+    max_resends: int = 2                    # re-sends before the step is reported and re-planned
+    bearing_timeout: float = 5.0            # s wall waiting for the bearing after arrival
+    heartbeat_timeout: float = 3.0          # s without vehicle heartbeat -> stop commanding
+    command_retry: float = 1.0              # s between GUIDED/arm retries
+    reorder_window: float = 1.0             # s: older bearings within it are inserted in order
+    journal: str = "robustloc-journal.db"   # SQLite journal (WAL, synchronous=FULL)
+    system_id: int = 255                    # our MAVLink system id (ArduPilot SYSID_MYGCS default)
+    component_id: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
+    autostart: bool = True                  # start the mission as soon as a vehicle is ready
+    signing_key: str = ""                   # path to a 32-byte MAVLink 2 key file (0600); "" = off
+    zenoh_mode: str = "peer"
+    zenoh_listen: tuple[str, ...] = ()
+    zenoh_connect: tuple[str, ...] = ()
+    zenoh_config: str = ""                  # zenoh JSON5 file replacing the defaults
+    warnings: tuple[str, ...] = field(default=(), compare=False)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    # -- derived -------------------------------------------------------------------------
+    def scenario_obj(self):
+        from robustloc.sim.scenarios import load_scenario  # scenario presets live in sim/
+        return load_scenario(self.scenario)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("warnings")
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    def runtime_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in RUNTIME_KEYS}
+
+    def with_changes(self, changes: dict[str, Any], *, runtime_only: bool = False) -> "ServiceConfig":
+        """A validated copy with ``changes`` applied (ConfigError, self unchanged, if invalid)."""
+        if not isinstance(changes, dict) or not changes:
+            raise ConfigError("config change must be a non-empty JSON object")
+        allowed = RUNTIME_KEYS if runtime_only else tuple(f.name for f in fields(self) if f.name != "warnings")
+        bad = sorted(set(changes) - set(allowed))
+        if bad:
+            raise ConfigError(f"cannot change {', '.join(bad)} at run time (allowed: {', '.join(allowed)})")
+        coerced = {k: _coerce(k, v) for k, v in changes.items()}
+        return replace(self, **coerced)
+
+
+
+
+def _coerce(name: str, value: Any) -> Any:
+    """Check one value's type against the dataclass field; tuples from lists."""
+    default = getattr(ServiceConfig, name, None) if name != "warnings" else ()
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name} must be a number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} must be a string, got {value!r}")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{name} must be a list, got {value!r}")
+        return tuple(value)
+    return value
+
+
+def _validate(c: ServiceConfig) -> None:
+    from robustloc.graphs.criteria import parse_criterion
+
+    for f in fields(c):
+        if f.name != "warnings":
+            _coerce(f.name, getattr(c, f.name))
+    if not c.prefix or any(ch in c.prefix for ch in "*$?# ") or c.prefix.startswith("/") or c.prefix.endswith("/"):
+        raise ConfigError(f"prefix {c.prefix!r} must be a plain Zenoh key (no wildcards, no leading/trailing '/')")
+    if not c.vehicles or len(set(c.vehicles)) != len(c.vehicles):
+        raise ConfigError(f"vehicles must be a non-empty list of distinct system ids, got {list(c.vehicles)}")
+    for v in c.vehicles:
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 254:
+            raise ConfigError(f"vehicle ids must be integers in 1..254, got {v!r}")
+    try:
+        parse_criterion(c.criterion)
+    except InputError as exc:
+        raise ConfigError(f"criterion: {exc}") from exc
+    if c.estimator not in ESTIMATORS:
+        raise ConfigError(f"estimator must be one of {ESTIMATORS}, got {c.estimator!r}")
+    positive_int = {"candidates": (8, 100_000), "lag": (2, 100_000)}
+    for name, (lo, hi) in positive_int.items():
+        v = getattr(c, name)
+        if not lo <= v <= hi:
+            raise ConfigError(f"{name} must be in {lo}..{hi}, got {v}")
+    for name in ("max_steps", "max_resends"):
+        if getattr(c, name) < 0:
+            raise ConfigError(f"{name} must be >= 0, got {getattr(c, name)}")
+    nonneg = ("step", "covariance_budget", "arrival_tolerance", "reorder_window")
+    positive = ("arrival_timeout", "bearing_timeout", "heartbeat_timeout", "command_retry")
+    for name in nonneg + positive:
+        v = getattr(c, name)
+        if not math.isfinite(v) or v < 0 or (name in positive and v == 0):
+            raise ConfigError(f"{name} must be a finite {'positive' if name in positive else 'non-negative'} "
+                              f"number, got {v}")
+    if c.step > 1e4:
+        raise ConfigError(f"step must be at most 1e4 m, got {c.step}")
+    for name in ("system_id", "component_id"):
+        if not 1 <= getattr(c, name) <= 255:
+            raise ConfigError(f"{name} must be in 1..255, got {getattr(c, name)}")
+    if c.system_id in c.vehicles:
+        raise ConfigError(f"system_id {c.system_id} clashes with a vehicle id")
+    if c.zenoh_mode not in ("peer", "client", "router"):
+        raise ConfigError(f"zenoh mode must be peer, client or router, got {c.zenoh_mode!r}")
+    if not c.journal:
+        raise ConfigError("journal path must not be empty")
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> ServiceConfig:
+    """Defaults, then the TOML file at ``path`` (if given), then ``overrides`` (CLI flags).
+
+    Missing or unreadable file, bad TOML, wrong types: ConfigError. Unknown keys: a
+    warning (logged and kept in ``warnings``).
+    """
+    data: dict[str, Any] = {}
+    warnings: list[str] = []
+    if path is not None:
+        p = Path(path)
+        try:
+            with p.open("rb") as fh:
+                raw = tomllib.load(fh)
+        except FileNotFoundError as exc:
+            raise ConfigError(f"config file not found: {p}") from exc
+        except PermissionError as exc:
+            raise ConfigError(f"config file not readable: {p}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {p} is not valid TOML: {exc}") from exc
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {p}: {exc}") from exc
+        known = {f.name for f in fields(ServiceConfig)} - {"warnings"}
+        for section, body in raw.items():
+            if section == "service" and isinstance(body, dict):
+                for k, v in body.items():
+                    if k in known and not k.startswith("zenoh_"):
+                        data[k] = v
+                    else:
+                        warnings.append(f"unknown key [service].{k} ignored")
+            elif section == "zenoh" and isinstance(body, dict):
+                for k, v in body.items():
+                    if k in ZENOH_KEYS:
+                        data[f"zenoh_{k}"] = v
+                    else:
+                        warnings.append(f"unknown key [zenoh].{k} ignored")
+            else:
+                warnings.append(f"unknown section or key {section!r} ignored")
+    for k, v in (overrides or {}).items():
+        if v is not None:
+            data[k] = v
+    coerced = {}
+    for k, v in data.items():
+        coerced[k] = _coerce(k, v)
+    for w in warnings:
+        log.warning("%s", w)
+    return ServiceConfig(**coerced, warnings=tuple(warnings))

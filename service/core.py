@@ -1,0 +1,652 @@
+"""The service's brain: estimation, planning and the mission state machine, with no I/O.
+
+:class:`ServiceCore` is driven by one worker thread (``service.daemon``) that hands it
+decoded inputs — bearing payloads, MAVLink messages from each vehicle, config and
+mission requests, clock ticks — and gives it an :class:`Outputs` object to publish and
+send through. Everything it accepts goes to the :class:`~robustloc.service.journal.Journal`
+*before* it is acted on, and the estimator is driven only through :func:`apply_event`,
+so replaying a journal (:func:`replay_events`) rebuilds exactly the live state.
+
+Mission controller, per vehicle (ArduPilot Rover conventions)::
+
+    waiting (no heartbeat) -> configuring (DO_SET_MODE GUIDED, ARM, retried until the
+    heartbeat shows GUIDED + armed) -> ready -> moving (SET_POSITION_TARGET_LOCAL_NED,
+    type_mask 3580) -> awaiting-bearing (arrived within tolerance) -> [bearing: update]
+    -> plan the next step ... -> done (step or covariance budget met)
+
+    heartbeat lost for heartbeat_timeout -> lost: stop commanding, report; heartbeat
+    back -> configuring again (GCS failsafe may have put it in HOLD) -> resend the target.
+
+Bearing/pose association: each vehicle's LOCAL_POSITION_NED (its odometry belief, in
+``time_boot_ms``) is kept in a short history; a bearing stamped ``t`` (s, vehicle clock)
+is attached to the belief at ``t``: a new pose (odometry step from the last pose) when
+the vehicle moved, else the last pose. A bearing newer than the newest telemetry is held
+until telemetry reaches its time (Zenoh keys are not ordered against each other); an
+older one within ``reorder_window`` s is attached to the pose at its time; older than
+that it is rejected with a counted reason.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import math
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from robustloc.bridges.messages import Bearing, Diagnostics, Estimate, MessageError, Plan
+from robustloc.errors import ConfigError, InputError, RobustlocError
+from robustloc.graphs.criteria import parse_criterion
+from robustloc.graphs.estimator import EstimatorConfig, make_estimator
+from robustloc.graphs.guard import TrapGuard
+from robustloc.graphs.models import azimuth, azimuth_gradient, wrap_angle
+from robustloc.graphs.planner import PlannerState, plan_heading
+from robustloc.service.config import ServiceConfig
+from robustloc.service.journal import Journal, JournalEvent
+
+log = logging.getLogger(__name__)
+
+M = mavlink2
+GUIDED = 15
+POSITION_ONLY_MASK = 3580
+MISSION_STATES = ("idle", "running", "paused", "stopped", "completed")
+MAX_REJECTIONS = 50
+FUTURE_TOLERANCE = 5.0  # s a bearing may lead the vehicle's newest telemetry before it is refused
+HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
+
+
+class Outputs(Protocol):
+    def publish(self, topic: str, payload: bytes) -> None: ...   # "estimate" | "plan" | "diagnostics"
+    def send(self, vehicle: int, msg: Any) -> None: ...          # a pymavlink message to the vehicle
+
+
+# ------------------------------------------------------------------------------ estimator glue
+
+def estimator_config(config: ServiceConfig) -> EstimatorConfig:
+    sc = config.scenario_obj()
+    return EstimatorConfig(bearing_std=sc.bearing_std, motion=sc.motion_noise, lag=config.lag)
+
+
+def apply_event(est, ev: JournalEvent | tuple[str, dict]):
+    """Apply one journaled event to an estimator; returns the snapshot after a bearing.
+
+    The live service and ``replay`` both go through here, so they make the same calls in
+    the same order. An event the estimator refuses raises InputError in both.
+    """
+    kind, p = (ev.kind, ev.payload) if isinstance(ev, JournalEvent) else ev
+    if kind == "vehicle":
+        est.add_vehicle(int(p["vehicle"]), tuple(p["start"]))
+    elif kind == "odometry":
+        est.add_odometry(int(p["vehicle"]), tuple(p["displacement"]), float(p["heading"]))
+    elif kind == "bearing":
+        est.add_bearing(int(p["vehicle"]), float(p["azimuth"]), frame=p["frame"], sigma=float(p["sigma"]),
+                        pose_index=int(p["pose_index"]))
+        return est.update()
+    return None
+
+
+def replay_events(events, config: ServiceConfig):
+    """Rebuild an estimator from journal events; returns (estimator, snapshots)."""
+    est = make_estimator(config.estimator, estimator_config(config))
+    snaps = []
+    for ev in events:
+        try:
+            snap = apply_event(est, ev)
+        except InputError as exc:
+            log.warning("journal event %s refused on replay: %s", getattr(ev, "seq", "?"), exc)
+            continue
+        if snap is not None:
+            snaps.append(snap)
+    return est, snaps
+
+
+# ------------------------------------------------------------------------------ per-vehicle state
+
+@dataclass
+class VehicleState:
+    vehicle: int
+    link: str = "waiting"            # waiting | configuring | ready | lost
+    phase: str = "idle"              # idle | moving | awaiting-bearing | done
+    hb_wall: float | None = None
+    mode: int | None = None
+    armed: bool = False
+    last_command_wall: float = -math.inf
+    telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
+    yaw: float = 0.0
+    registered: bool = False
+    pose_times: list = field(default_factory=list)   # vehicle clock s of each pose
+    pose_belief: list = field(default_factory=list)  # believed (x, y) of each pose
+    target: tuple[float, float] | None = None
+    heading: float | None = None
+    target_wall: float = 0.0
+    resends: int = 0
+    arrival_time: float | None = None
+    arrival_wall: float = 0.0
+    steps: int = 0
+    last_bearing_time: float = -math.inf
+    held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
+    accepted: set = field(default_factory=set)      # (time, azimuth) keys, duplicate check
+
+    @property
+    def telemetry_time(self) -> float:
+        return self.telemetry[-1][0] if self.telemetry else -math.inf
+
+    def belief_at(self, t: float) -> tuple[float, float] | None:
+        """Believed (x, y) at vehicle time t: the newest telemetry sample at or before t."""
+        if not self.telemetry:
+            return None
+        times = [s[0] for s in self.telemetry]
+        i = bisect.bisect_right(times, t + 1e-9) - 1
+        s = self.telemetry[max(i, 0)]
+        return (s[1], s[2])
+
+    def to_dict(self, now: float) -> dict[str, Any]:
+        return {
+            "link": self.link, "phase": self.phase, "mode": self.mode, "armed": self.armed,
+            "heartbeat_age": None if self.hb_wall is None else round(now - self.hb_wall, 3),
+            "steps": self.steps, "target": self.target, "heading": self.heading,
+            "position": list(self.telemetry[-1][1:]) if self.telemetry else None,
+            "poses": len(self.pose_times),
+        }
+
+
+# ------------------------------------------------------------------------------ the core
+
+class ServiceCore:
+    """Single-threaded service logic (see module docstring)."""
+
+    def __init__(self, config: ServiceConfig, journal: Journal, outputs: Outputs,
+                 clock=time.monotonic) -> None:
+        self.config = config
+        self.journal = journal
+        self.out = outputs
+        self.clock = clock
+        self.scenario = config.scenario_obj()
+        self.est = make_estimator(config.estimator, estimator_config(config))
+        self.vehicles = {v: VehicleState(v) for v in config.vehicles}
+        self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
+        self.counters: Counter = Counter()
+        self.rejections: deque = deque(maxlen=MAX_REJECTIONS)
+        self.mission = "idle"
+        self.mission_reason = ""
+        self.snapshot = None
+        self.last_plan: dict[int, Plan] = {}
+        self.timings: dict[str, float] = {}
+        self.last_update_wall: float | None = None
+        self.started_wall = clock()
+        self._restore()
+        if self.mission == "idle" and config.autostart:
+            self._set_mission("running", "autostart")
+
+    # -- journal ---------------------------------------------------------------------
+    def _restore(self) -> None:
+        """Rebuild from an existing journal: estimator, per-vehicle poses and steps, the
+        runtime config, the mission state and each vehicle's last unfinished target."""
+        events = list(self.journal.events())
+        if not events:
+            self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "start"})
+            return
+        for ev in events:
+            p = ev.payload
+            if ev.kind == "config":
+                try:
+                    self.config = self.config.with_changes(p["config"], runtime_only=True)
+                except ConfigError as exc:
+                    log.warning("journal config event %d ignored: %s", ev.seq, exc)
+                continue
+            if ev.kind == "mission":
+                self.mission, self.mission_reason = p["state"], p.get("reason", "")
+                continue
+            v = ev.vehicle
+            vs = self.vehicles.get(v) if v is not None else None
+            if ev.kind == "plan" and vs is not None:
+                vs.target, vs.heading = tuple(p["target"][:2]), p["heading"]
+                vs.phase = "moving"
+                self.last_plan[v] = Plan.from_dict(p)
+                continue
+            try:
+                snap = apply_event(self.est, ev)
+            except InputError as exc:
+                log.warning("journal event %d refused on restore: %s", ev.seq, exc)
+                continue
+            if vs is None:
+                continue
+            if ev.kind == "vehicle":
+                vs.registered = True
+                vs.pose_times, vs.pose_belief = [p["time"]], [tuple(p["start"][:2])]
+            elif ev.kind == "odometry":
+                vs.pose_times.append(p["time"])
+                vs.pose_belief.append(tuple(p["belief"]))
+            elif ev.kind == "bearing":
+                vs.last_bearing_time = max(vs.last_bearing_time, p["time"])
+                vs.accepted.add((p["time"], p["azimuth_raw"]))
+                if p.get("completes_step"):
+                    vs.steps += 1
+                    vs.phase, vs.target = "idle", None
+            if snap is not None:
+                self.snapshot = snap
+        for vs in self.vehicles.values():
+            if self.config.max_steps and vs.steps >= self.config.max_steps:
+                vs.phase = "done"
+        self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "restart"})
+        log.info("restored from journal %s: %d events, %d bearings, mission %s", self.journal.path,
+                 len(events), len(self.est.bearings), self.mission)
+
+    def _set_mission(self, state: str, reason: str) -> None:
+        self.journal.append("mission", {"state": state, "reason": reason})
+        self.mission, self.mission_reason = state, reason
+        log.info("mission %s: %s", state, reason)
+
+    # -- diagnostics -----------------------------------------------------------------
+    def reject(self, key: str, reason: str, publish: bool = True) -> None:
+        self.counters[f"rejected.{key}"] += 1
+        self.rejections.append({"key": key, "reason": reason, "time": time.time()})
+        log.info("rejected %s: %s", key, reason)
+        if publish:
+            self.publish_diagnostics()
+
+    def diagnostics(self) -> Diagnostics:
+        return Diagnostics(counters=dict(self.counters), last_rejections=list(self.rejections))
+
+    def publish_diagnostics(self) -> None:
+        try:
+            self.out.publish("diagnostics", self.diagnostics().to_bytes())
+        except RobustlocError as exc:  # never let diagnostics take the worker down
+            log.warning("cannot publish diagnostics: %s", exc)
+
+    # -- inputs ----------------------------------------------------------------------
+    def handle_bearing_payload(self, key_vehicle: int | None, payload: bytes, now: float) -> None:
+        """A sample on ``<prefix>/<vehicle>/bearing``: decode, check, hold or process."""
+        try:
+            b = Bearing.from_bytes(payload)
+        except MessageError as exc:
+            self.reject("bearing", f"undecodable: {exc}")
+            return
+        vs = self.vehicles.get(b.vehicle)
+        if vs is None:
+            self.reject("bearing", f"unknown vehicle {b.vehicle}")
+            return
+        if key_vehicle is not None and key_vehicle != b.vehicle:
+            self.reject("bearing", f"vehicle {b.vehicle} published on vehicle {key_vehicle}'s key")
+            return
+        if not vs.registered:
+            self.reject("bearing", f"vehicle {b.vehicle} has no position yet")
+            return
+        if (b.time, b.azimuth) in vs.accepted:
+            self.reject("bearing", f"duplicate bearing t={b.time} from vehicle {b.vehicle}")
+            return
+        if b.time > vs.telemetry_time + FUTURE_TOLERANCE:
+            self.reject("bearing", f"timestamp {b.time:.3f} s is {b.time - vs.telemetry_time:.1f} s ahead of "
+                                   f"vehicle {b.vehicle}'s telemetry")
+            return
+        if b.time < vs.last_bearing_time - self.config.reorder_window:
+            self.reject("bearing", f"out of order by {vs.last_bearing_time - b.time:.3f} s "
+                                   f"> reorder window {self.config.reorder_window} s")
+            return
+        if b.time > vs.telemetry_time + 1e-9:
+            vs.held.append((now, b))
+            self.counters["bearing.held"] += 1
+            return
+        self._process_bearing(vs, b, now)
+
+    def _release_held(self, vs: VehicleState, now: float, force: bool = False) -> None:
+        if not vs.held:
+            return
+        keep = []
+        for wall, b in sorted(vs.held, key=lambda wb: wb[1].time):
+            if b.time <= vs.telemetry_time + 1e-9 or force or now - wall > HOLD_TIMEOUT:
+                self._process_bearing(vs, b, now)
+            else:
+                keep.append((wall, b))
+        vs.held = keep
+
+    def _process_bearing(self, vs: VehicleState, b: Bearing, now: float) -> None:
+        v = vs.vehicle
+        if b.time < vs.pose_times[-1] - 1e-9:
+            # late but within the window: the pose at its time
+            k = max(bisect.bisect_right(vs.pose_times, b.time + 1e-9) - 1, 0)
+        else:
+            belief = vs.belief_at(b.time) or vs.pose_belief[-1]
+            last = vs.pose_belief[-1]
+            d = (belief[0] - last[0], belief[1] - last[1])
+            if math.hypot(*d) > 1e-6 * max(self._step(), 1e-9):
+                heading = math.atan2(d[1], d[0])
+                ev = {"vehicle": v, "displacement": list(d), "heading": heading, "time": b.time,
+                      "belief": list(belief)}
+                self.journal.append("odometry", ev, vehicle=v)
+                apply_event(self.est, ("odometry", ev))
+                vs.pose_times.append(b.time)
+                vs.pose_belief.append(tuple(belief))
+                self.counters["odometry.accepted"] += 1
+            k = len(vs.pose_times) - 1
+        completes = (vs.phase == "awaiting-bearing" and vs.arrival_time is not None
+                     and b.time >= vs.arrival_time - 1e-6)
+        ev = {"vehicle": v, "pose_index": k, "azimuth": b.azimuth, "azimuth_raw": b.azimuth, "frame": b.frame,
+              "sigma": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
+        seq = self.journal.append("bearing", ev, vehicle=v)
+        vs.accepted.add((b.time, b.azimuth))
+        vs.last_bearing_time = max(vs.last_bearing_time, b.time)
+        t0 = time.perf_counter()
+        try:
+            snap = apply_event(self.est, ("bearing", ev))
+        except InputError as exc:  # journaled and refused the same way on replay
+            self.reject("bearing", f"estimator refused journal #{seq}: {exc}")
+            return
+        self.timings["update_ms"] = 1e3 * (time.perf_counter() - t0)
+        self.counters["bearing.accepted"] += 1
+        self.snapshot = snap
+        self.last_update_wall = now
+        if snap.failure:
+            self.counters["estimator.failures"] += 1
+            self.reject("estimator", snap.failure)
+        if completes:
+            vs.steps += 1
+            vs.phase, vs.target, vs.arrival_time = "idle", None, None
+            self._check_budgets(vs)
+        self.publish_estimate()
+        if vs.phase == "idle" and self.mission == "running" and vs.link == "ready":
+            self._plan_and_send(vs, now)
+
+    def handle_mavlink(self, vehicle: int, msg: Any, now: float) -> None:
+        vs = self.vehicles.get(vehicle)
+        if vs is None:
+            self.counters["mavlink.unknown_vehicle"] += 1
+            return
+        if msg.get_srcSystem() != vehicle:
+            self.counters["mavlink.wrong_system"] += 1
+            return
+        mtype = msg.get_type()
+        self.counters[f"mavlink.{mtype}"] += 1
+        if mtype == "HEARTBEAT":
+            if msg.get_srcComponent() != M.MAV_COMP_ID_AUTOPILOT1:
+                return
+            vs.hb_wall = now
+            vs.mode = int(msg.custom_mode)
+            vs.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+            if vs.link in ("waiting", "lost"):
+                log.info("vehicle %d heartbeat %s", vehicle, "back" if vs.link == "lost" else "seen")
+                if vs.link == "lost":
+                    self.counters["vehicle.heartbeat_back"] += 1
+                vs.link = "configuring"
+            if vs.link == "configuring":
+                self._configure(vs, now)
+            elif vs.link == "ready" and (vs.mode != GUIDED or not vs.armed):
+                log.warning("vehicle %d left GUIDED/armed (mode %s armed %s)", vehicle, vs.mode, vs.armed)
+                vs.link = "configuring"
+                self._configure(vs, now)
+        elif mtype == "LOCAL_POSITION_NED":
+            t, x, y = msg.time_boot_ms / 1000.0, float(msg.x), float(msg.y)
+            if not (math.isfinite(x) and math.isfinite(y)):
+                self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED not finite")
+                return
+            if vs.telemetry and t < vs.telemetry_time:
+                self.counters["mavlink.telemetry_out_of_order"] += 1
+                return
+            vs.telemetry.append((t, x, y))
+            if not vs.registered:
+                self._register(vs, t, x, y)
+            if vs.phase == "moving" and vs.target is not None:
+                if math.hypot(x - vs.target[0], y - vs.target[1]) <= self._tolerance():
+                    vs.phase, vs.arrival_time, vs.arrival_wall = "awaiting-bearing", t, now
+            self._release_held(vs, now)
+        elif mtype == "ATTITUDE":
+            if math.isfinite(msg.yaw):
+                vs.yaw = float(msg.yaw)
+        elif mtype == "COMMAND_ACK":
+            if msg.result != M.MAV_RESULT_ACCEPTED:
+                self.reject("mavlink", f"vehicle {vehicle} refused command {msg.command}: result {msg.result}")
+        elif mtype == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
+            log.debug("vehicle %d: %s", vehicle, text.rstrip("\x00"))
+
+    def _register(self, vs: VehicleState, t: float, x: float, y: float) -> None:
+        ev = {"vehicle": vs.vehicle, "start": [x, y, vs.yaw], "time": t}
+        self.journal.append("vehicle", ev, vehicle=vs.vehicle)
+        apply_event(self.est, ("vehicle", ev))
+        vs.registered = True
+        vs.pose_times, vs.pose_belief = [t], [(x, y)]
+
+    # -- mission controller -----------------------------------------------------------
+    def _configure(self, vs: VehicleState, now: float) -> None:
+        if vs.mode == GUIDED and vs.armed:
+            vs.link = "ready"
+            log.info("vehicle %d ready (GUIDED, armed)", vs.vehicle)
+            if self.mission == "running":
+                self._resume_vehicle(vs, now)
+            return
+        if now - vs.last_command_wall < self.config.command_retry:
+            return
+        vs.last_command_wall = now
+        if vs.mode != GUIDED:
+            self.counters["command.set_mode"] += 1
+            self.out.send(vs.vehicle, self.mav.command_long_encode(
+                vs.vehicle, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED, 0, 0, 0, 0, 0))
+        else:
+            self.counters["command.arm"] += 1
+            self.out.send(vs.vehicle, self.mav.command_long_encode(
+                vs.vehicle, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+
+    def _resume_vehicle(self, vs: VehicleState, now: float) -> None:
+        if vs.phase == "done" or not vs.registered:
+            return
+        if vs.phase in ("moving", "awaiting-bearing") and vs.target is not None:
+            vs.phase = "moving"
+            self._send_target(vs, now, resend=True)
+        elif vs.phase == "idle":
+            self._plan_and_send(vs, now)
+
+    def _step(self) -> float:
+        return self.config.step or self.scenario.step
+
+    def _tolerance(self) -> float:
+        return self.config.arrival_tolerance or 0.1 * self._step()
+
+    def _check_budgets(self, vs: VehicleState) -> None:
+        if self.config.max_steps and vs.steps >= self.config.max_steps:
+            vs.phase = "done"
+        snap = self.snapshot
+        if (self.config.covariance_budget > 0 and snap is not None and snap.observable
+                and math.sqrt(max(np.linalg.eigvalsh(snap.source_cov)[-1], 0.0)) <= self.config.covariance_budget):
+            for other in self.vehicles.values():
+                other.phase = "done"
+            self._set_mission("completed", f"covariance budget met: sigma_max <= {self.config.covariance_budget} m")
+            return
+        if all(o.phase == "done" for o in self.vehicles.values()):
+            self._set_mission("completed", f"step budget met: {self.config.max_steps} steps per vehicle")
+
+    def _plan_and_send(self, vs: VehicleState, now: float) -> None:
+        if vs.phase != "idle" or vs.link != "ready" or self.mission != "running" or not vs.telemetry:
+            return
+        t0 = time.perf_counter()
+        heading, criterion, score = self.plan(vs)
+        self.timings["plan_ms"] = 1e3 * (time.perf_counter() - t0)
+        cur = vs.telemetry[-1]
+        r = self._step()
+        target = (cur[1] + r * math.cos(heading), cur[2] + r * math.sin(heading))
+        step = sum(o.steps for o in self.vehicles.values())
+        plan = Plan(vehicle=vs.vehicle, step=step, heading=heading, target=(target[0], target[1], 0.0),
+                    criterion=criterion, score=score if math.isfinite(score) else 0.0, time=cur[0])
+        self.journal.append("plan", plan.to_dict(), vehicle=vs.vehicle)
+        self.last_plan[vs.vehicle] = plan
+        vs.target, vs.heading, vs.phase, vs.resends = target, heading, "moving", 0
+        self.out.publish("plan", plan.to_bytes())
+        self._send_target(vs, now)
+
+    def _send_target(self, vs: VehicleState, now: float, resend: bool = False) -> None:
+        if vs.link != "ready":
+            return
+        x, y = vs.target
+        vs.target_wall = now
+        self.counters["command.target_resent" if resend else "command.target"] += 1
+        self.out.send(vs.vehicle, self.mav.set_position_target_local_ned_encode(
+            int(1000 * (vs.telemetry_time if vs.telemetry else 0.0)) & 0xFFFFFFFF, vs.vehicle, 1,
+            M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK, x, y, 0.0, 0, 0, 0, 0, 0, 0, 0, 0))
+
+    def plan(self, vs: VehicleState) -> tuple[float, str, float]:
+        """Choose the next heading of ``vs``: (heading rad, criterion used, score)."""
+        snap = self.snapshot
+        positions, azimuths = self.est.bearing_arrays()
+        cur_pose = self.est.pose(vs.vehicle)
+        current = np.asarray(cur_pose[:2])
+        if snap is None or snap.source is None or len(azimuths) < 2:
+            # nothing to aim at yet: turn perpendicular to our latest bearing (a circle
+            # about the source, the identification intuition), else keep the heading
+            mine = [b for b in self.est.bearings if b.vehicle == vs.vehicle]
+            if mine:
+                return wrap_angle(self.est.world_azimuth(mine[-1]) + math.pi / 2), "fallback-perpendicular", 0.0
+            return float(cur_pose[2]), "fallback-heading", 0.0
+        criterion = parse_criterion(self.config.criterion)
+        joint = self.est.joint_covariance(vs.vehicle) if criterion.family == "posterior" else None
+        if criterion.family == "posterior" and joint is None:
+            criterion = parse_criterion("identification-d")   # graph has no source yet
+        source = np.asarray(snap.source)
+        # other vehicles' pending moves: their predicted bearings at their targets
+        for o in self.vehicles.values():
+            if o is vs or o.target is None or o.phase not in ("moving", "awaiting-bearing"):
+                continue
+            tgt = np.asarray(o.target)
+            positions = np.vstack([positions, tgt])
+            azimuths = np.append(azimuths, azimuth(source, tgt))
+            if joint is not None:
+                joint = _predicted_update(joint, source, tgt, self.scenario.bearing_std)
+        state = PlannerState(positions, azimuths, source, current, self._step(), self.scenario.motion_noise,
+                             self.scenario.bearing_std, self.scenario.model_sigma, joint)
+        guard = TrapGuard() if self.config.guard else TrapGuard.off()
+        result = plan_heading(state, criterion, candidates=self.config.candidates, refine=self.config.refine,
+                              guard=guard)
+        return float(result.heading), result.criterion.key, float(result.score)
+
+    def publish_estimate(self) -> None:
+        snap = self.snapshot
+        if snap is None:
+            return
+        plan_scores = [p.score for p in self.last_plan.values()]
+        est = Estimate(
+            step=snap.step, time=time.time(),
+            source=None if snap.source is None else tuple(float(c) for c in snap.source),
+            source_cov=None if snap.source_cov is None or not np.all(np.isfinite(snap.source_cov))
+            else tuple(tuple(float(c) for c in row) for row in snap.source_cov),
+            poses={v: tuple(p) for v, p in snap.poses.items()},
+            criterion=self.config.criterion,
+            criterion_value=plan_scores[-1] if plan_scores else None,
+            observable=bool(snap.observable and snap.source is not None and snap.source_cov is not None),
+            reason=snap.reason, timings=dict(self.timings))
+        self.out.publish("estimate", est.to_bytes())
+
+    # -- clock -------------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        """Periodic work: heartbeat loss, command retries, arrival and bearing timeouts."""
+        for vs in self.vehicles.values():
+            if vs.hb_wall is not None and vs.link != "lost" and now - vs.hb_wall > self.config.heartbeat_timeout:
+                vs.link = "lost"
+                self.counters["vehicle.heartbeat_lost"] += 1
+                self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - vs.hb_wall:.1f} s: "
+                                       "commanding stopped")
+            if vs.link == "configuring":
+                self._configure(vs, now)
+            self._release_held(vs, now)
+            if vs.link != "ready" or self.mission != "running":
+                continue
+            if vs.phase == "moving" and now - vs.target_wall > self.config.arrival_timeout:
+                if vs.resends < self.config.max_resends:
+                    vs.resends += 1
+                    self._send_target(vs, now, resend=True)
+                else:
+                    self.reject("mission", f"vehicle {vs.vehicle} did not reach its target after "
+                                           f"{vs.resends} re-sends: re-planning")
+                    vs.phase, vs.target = "idle", None
+                    self._plan_and_send(vs, now)
+            elif vs.phase == "awaiting-bearing" and now - vs.arrival_wall > self.config.bearing_timeout:
+                self.reject("mission", f"vehicle {vs.vehicle}: no bearing {self.config.bearing_timeout} s after "
+                                       "arrival: re-planning")
+                vs.phase, vs.target = "idle", None
+                self._plan_and_send(vs, now)
+            elif vs.phase == "idle":
+                self._plan_and_send(vs, now)
+
+    # -- requests ------------------------------------------------------------------------
+    def change_config(self, changes: Any) -> dict[str, Any]:
+        """Validate and apply a run-time config change (journaled first); ConfigError if bad."""
+        if not isinstance(changes, dict):
+            self.reject("config", "payload must be a JSON object")
+            raise ConfigError("config change must be a JSON object")
+        try:
+            new = self.config.with_changes(changes, runtime_only=True)
+        except ConfigError as exc:
+            self.reject("config", str(exc))
+            raise
+        self.journal.append("config", {"config": new.runtime_dict(), "reason": "request", "changes": changes})
+        self.config = new
+        self.counters["config.changes"] += 1
+        return new.runtime_dict()
+
+    def mission_command(self, command: str | None) -> dict[str, Any]:
+        now = self.clock()
+        if command in (None, "", "status"):
+            pass
+        elif command == "start" or command == "resume":
+            if self.mission in ("completed",):
+                raise ConfigError(f"mission already {self.mission}: {self.mission_reason}")
+            self._set_mission("running", command)
+            for vs in self.vehicles.values():
+                if vs.link == "ready":
+                    self._resume_vehicle(vs, now)
+        elif command == "pause":
+            if self.mission != "running":
+                raise ConfigError(f"cannot pause a {self.mission} mission")
+            self._set_mission("paused", "request")
+        elif command == "stop":
+            self._set_mission("stopped", "request")
+        else:
+            self.reject("mission", f"unknown mission command {command!r}")
+            raise ConfigError(f"unknown mission command {command!r}: use start, pause, resume, stop or status")
+        return self.mission_status()
+
+    def mission_status(self) -> dict[str, Any]:
+        return {"state": self.mission, "reason": self.mission_reason,
+                "steps": {v: vs.steps for v, vs in self.vehicles.items()},
+                "max_steps": self.config.max_steps}
+
+    def state(self) -> dict[str, Any]:
+        now = self.clock()
+        snap = self.snapshot
+        return {
+            "mission": self.mission_status(),
+            "config": self.config.runtime_dict(),
+            "vehicles": {v: vs.to_dict(now) for v, vs in self.vehicles.items()},
+            "estimate": None if snap is None else {
+                "step": snap.step, "observable": snap.observable, "reason": snap.reason,
+                "source": None if snap.source is None else [float(c) for c in snap.source],
+                "source_cov": None if snap.source_cov is None else np.asarray(snap.source_cov).tolist(),
+                "bearings": snap.bearings},
+            "plans": {v: p.to_dict() for v, p in self.last_plan.items()},
+            "counters": dict(self.counters),
+            "journal": {"path": str(self.journal.path), "events": self.journal.appended},
+            "timings": dict(self.timings),
+        }
+
+    def health(self, worker_alive: bool) -> dict[str, Any]:
+        now = self.clock()
+        lost = [v for v, vs in self.vehicles.items() if vs.link == "lost"]
+        status = "ok" if worker_alive and not lost else "degraded"
+        return {"status": status, "worker_alive": worker_alive, "mission": self.mission,
+                "vehicles_lost": lost, "uptime_s": round(now - self.started_wall, 3),
+                "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),
+                "estimator_failures": self.counters.get("estimator.failures", 0)}
+
+
+def _predicted_update(joint: np.ndarray, source: np.ndarray, at: np.ndarray, sigma: float) -> np.ndarray:
+    """(u_K, s) covariance after another vehicle's predicted bearing of the source from ``at``
+    (its position uncertainty is not in ``joint``; first-order Kalman update on s)."""
+    g = azimuth_gradient(source, at)
+    h = np.zeros(4)
+    h[2:] = g
+    s = float(h @ joint @ h) + sigma**2
+    k = joint @ h / s
+    out = joint - np.outer(k, h @ joint)
+    return 0.5 * (out + out.T)

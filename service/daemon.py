@@ -1,0 +1,291 @@
+"""The long-running daemon: Zenoh pub/sub and queryables around :class:`ServiceCore`.
+
+Threads (STYLE §1: the only module with sessions, threads and an event loop):
+
+- Zenoh and MAVLink-link callbacks only *enqueue* (they never touch GTSAM);
+- one worker owns the core (graph, planner, journal) and drains the queue;
+- a heartbeat thread sends our HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER) at 1 Hz to every
+  vehicle, only while the worker is alive (it refreshes a watchdog every loop).
+
+Queryables under ``<prefix>/service/``: ``state`` and ``health`` are answered from the
+callback with a snapshot the worker refreshes (no GTSAM); ``config`` and ``mission``
+with a payload are handed to the worker and answered by it. A liveliness token
+``<prefix>/service/alive`` announces the service.
+
+``Service`` is a context manager; ``stop()`` (also on SIGTERM / Ctrl-C in ``serve``)
+finishes the current update, flushes the journal and closes the session.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from robustloc.bridges import keys
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.bridges.signing import SigningConfig
+from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.errors import ConfigError, RobustlocError
+from robustloc.service.config import ServiceConfig
+from robustloc.service.core import ServiceCore
+from robustloc.service.journal import Journal
+
+log = logging.getLogger(__name__)
+
+WORKER_TICK = 0.05       # s between periodic checks
+WATCHDOG = 2.0           # s: heartbeat stops if the worker has not looped for this long
+MAX_QUEUE = 100_000
+
+
+def zenoh_settings(config: ServiceConfig) -> ZenohSettings:
+    return ZenohSettings(mode=config.zenoh_mode, listen=tuple(config.zenoh_listen),
+                         connect=tuple(config.zenoh_connect), config_file=config.zenoh_config or None)
+
+
+class _ZenohOutputs:
+    def __init__(self, service: "Service") -> None:
+        self.svc = service
+
+    def publish(self, topic: str, payload: bytes) -> None:
+        self.svc.publishers[topic].put(payload)
+
+    def send(self, vehicle: int, msg: Any) -> None:
+        self.svc.links[vehicle].send(msg)
+
+
+class Service:
+    """robustloc's daemon (see module docstring). ``session``: reuse an open Zenoh
+    session (tests, the demo); otherwise one is opened from the config."""
+
+    def __init__(self, config: ServiceConfig, session: zenoh.Session | None = None) -> None:
+        self.config = config
+        self._own_session = session is None
+        self.journal = Journal(config.journal)
+        self.session = session
+        self.links: dict[int, MavlinkLink] = {}
+        self.publishers: dict[str, Any] = {}
+        self._subs: list[Any] = []
+        self._queryables: list[Any] = []
+        self._token = None
+        self._queue: queue.Queue = queue.Queue(maxsize=MAX_QUEUE)
+        self._stop = threading.Event()
+        self._stopped = threading.Event()
+        self._alive = time.monotonic()
+        self._snapshot_lock = threading.Lock()
+        self._state: dict[str, Any] = {}
+        self._health: dict[str, Any] = {}
+        self.core: ServiceCore | None = None
+        self._threads: list[threading.Thread] = []
+        self.dropped = 0
+        self.error: BaseException | None = None
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def start(self) -> "Service":
+        try:
+            if self.session is None:
+                self.session = open_session(zenoh_settings(self.config))
+            p = self.config.prefix
+            signing = None
+            if self.config.signing_key:
+                signing = SigningConfig(key_file=self.config.signing_key)
+            for v in self.config.vehicles:
+                link = MavlinkLink(self.session, v, side="gcs", prefix=p, source_system=self.config.system_id,
+                                   source_component=self.config.component_id, signing=signing)
+                link.add_callback(lambda msg, v=v: self._enqueue(("mavlink", v, msg)))
+                self.links[v] = link
+            for topic, key in (("estimate", keys.estimate(p)), ("plan", keys.plan(p)),
+                               ("diagnostics", keys.diagnostics(p))):
+                self.publishers[topic] = self.session.declare_publisher(key)
+            self.core = ServiceCore(self.config, self.journal, _ZenohOutputs(self))
+            self._subs.append(self.session.declare_subscriber(f"{p}/*/bearing", self._on_bearing))
+            for name in keys.SERVICE_QUERYABLES:
+                self._queryables.append(self.session.declare_queryable(
+                    keys.service_queryable(p, name), lambda q, name=name: self._on_query(name, q)))
+            self._token = self.session.liveliness().declare_token(keys.liveliness_service(p))
+        except BaseException:
+            self._teardown()
+            raise
+        self._refresh_snapshots()
+        for target, name in ((self._work, "service-worker"), (self._heartbeat, "service-heartbeat")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("service up: prefix %s vehicles %s criterion %s journal %s", self.config.prefix,
+                 list(self.config.vehicles), self.config.criterion, self.config.journal)
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Finish the current update, flush the journal, close everything (idempotent)."""
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout)
+        self._threads = []
+        self._teardown()
+
+    def _teardown(self) -> None:
+        for q in self._queryables + self._subs:
+            try:
+                q.undeclare()
+            except zenoh.ZError:
+                pass
+        self._queryables, self._subs = [], []
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except zenoh.ZError:
+                pass
+            self._token = None
+        for link in self.links.values():
+            link.close()
+        self.links = {}
+        for pub in self.publishers.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        self.publishers = {}
+        if self.journal is not None:
+            self.journal.close()
+            self.journal = None
+        if self._own_session and self.session is not None:
+            self.session.close()
+            self.session = None
+        self._stopped.set()
+
+    def __enter__(self) -> "Service":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the mission is completed or stopped (True) or ``timeout`` s pass."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._stop.is_set():
+            with self._snapshot_lock:
+                state = self._state.get("mission", {}).get("state")
+            if state in ("completed", "stopped"):
+                return True
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+            self._stop.wait(0.05)
+        return True
+
+    # -- callbacks (enqueue only) ----------------------------------------------------------
+    def _enqueue(self, item: tuple) -> None:
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+
+    def _on_bearing(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        parts = key.split("/")
+        try:
+            vehicle = int(parts[-2])
+        except (ValueError, IndexError):
+            vehicle = -1
+        self._enqueue(("bearing", vehicle, sample.payload.to_bytes()))
+
+    def _on_query(self, name: str, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        if name in ("state", "health") or (name == "config" and not payload):
+            with self._snapshot_lock:
+                body = {"state": self._state, "health": self._health,
+                        "config": self._state.get("config", {})}[name]
+                if name == "health":
+                    body = dict(body, worker_alive=time.monotonic() - self._alive < WATCHDOG)
+            query.reply(query.key_expr, json.dumps(body).encode())
+            return
+        self._enqueue(("query", name, query, payload))
+
+    # -- worker --------------------------------------------------------------------------
+    def _work(self) -> None:
+        core = self.core
+        try:
+            while not self._stop.is_set():
+                self._alive = time.monotonic()
+                try:
+                    item = self._queue.get(timeout=WORKER_TICK)
+                except queue.Empty:
+                    item = None
+                now = time.monotonic()
+                if item is not None:
+                    self._handle(core, item, now)
+                    # drain what is already there before the periodic work
+                    for _ in range(256):
+                        try:
+                            item = self._queue.get_nowait()
+                        except queue.Empty:
+                            break
+                        self._handle(core, item, time.monotonic())
+                core.tick(time.monotonic())
+                self._refresh_snapshots()
+        except BaseException as exc:  # noqa: BLE001 - reported, then the heartbeat stops
+            self.error = exc
+            log.exception("service worker died: %s", exc)
+        finally:
+            self._alive = -1e9
+
+    def _handle(self, core: ServiceCore, item: tuple, now: float) -> None:
+        kind = item[0]
+        try:
+            if kind == "bearing":
+                core.handle_bearing_payload(item[1], item[2], now)
+            elif kind == "mavlink":
+                core.handle_mavlink(item[1], item[2], now)
+            elif kind == "query":
+                self._answer(core, item[1], item[2], item[3])
+        except RobustlocError as exc:
+            core.reject(kind, str(exc))
+
+    def _answer(self, core: ServiceCore, name: str, query: zenoh.Query, payload: bytes) -> None:
+        try:
+            try:
+                request = json.loads(payload.decode("utf-8")) if payload else {}
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                core.reject(name, f"request is not JSON: {exc}")
+                raise ConfigError(f"request is not JSON: {exc}") from exc
+            if name == "config":
+                body = {"ok": True, "config": core.change_config(request)}
+            elif name == "mission":
+                cmd = request.get("command") if isinstance(request, dict) else None
+                if not isinstance(request, dict) or (cmd is not None and not isinstance(cmd, str)):
+                    core.reject(name, "mission request must be {\"command\": \"start|pause|resume|stop|status\"}")
+                    raise ConfigError("mission request must be {\"command\": \"start|pause|resume|stop|status\"}")
+                body = {"ok": True, "mission": core.mission_command(cmd)}
+            else:
+                body = {"ok": False, "error": f"unknown queryable {name}"}
+        except RobustlocError as exc:
+            body = {"ok": False, "error": str(exc)}
+        query.reply(query.key_expr, json.dumps(body).encode())
+
+    def _refresh_snapshots(self) -> None:
+        core = self.core
+        if core is None:
+            return
+        state = core.state()
+        state["dropped"] = self.dropped
+        state["links"] = {v: link.stats for v, link in self.links.items()}
+        health = core.health(worker_alive=True)
+        with self._snapshot_lock:
+            self._state, self._health = state, health
+
+    # -- heartbeat -----------------------------------------------------------------------
+    def _heartbeat(self) -> None:
+        while True:
+            # silent while the worker is unhealthy, so the vehicle's GCS failsafe acts
+            if time.monotonic() - self._alive <= WATCHDOG:
+                for link in list(self.links.values()):
+                    try:
+                        link.send(link.mav.heartbeat_encode(18, 8, 0, 0, 4))  # ONBOARD_CONTROLLER, INVALID, ACTIVE
+                    except RobustlocError as exc:
+                        log.warning("heartbeat to vehicle %d failed: %s", link.vehicle, exc)
+            if self._stop.wait(1.0):
+                return

@@ -1,0 +1,229 @@
+"""The one-command demo: SITL rover + service (+ vision bridge) on loopback Zenoh.
+
+Two real Zenoh sessions over ``tcp/127.0.0.1:<free port>`` (multicast scouting off): the
+service's, which listens, and the vehicle side's (SITL rover in lockstep, vision
+bridge with ``--camera``), which connects. The service drives the rover through
+MAVLink over Zenoh exactly as it would drive ArduPilot; the demo itself only watches
+``<prefix>/estimate`` (progress) and ``<prefix>/sim/truth`` (ground truth, for the
+plot), which the service never reads.
+
+Outputs in ``out``: ``trajectory.png``, ``result.json``
+(``{"steps", "error", "criterion", "wall_s", ...}``) and ``journal.db``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robustloc.bridges import keys
+from robustloc.bridges.messages import Estimate
+from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.errors import ConfigError, RobustlocError
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+
+log = logging.getLogger(__name__)
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    out: Path = Path("out/demo")
+    camera: bool = False
+    steps: int = 120
+    seed: int = 1
+    scenario: str = "paper-2016"
+    criterion: str = "posterior-d"
+    candidates: int = 360
+    estimator: str = "graph"
+    guard: bool = True
+    quiet: bool = False
+    timeout: float = 600.0
+    prefix: str = "robustloc"
+
+
+@dataclass
+class DemoResult:
+    completed: bool
+    steps: int
+    estimate: tuple[float, float] | None
+    source: tuple[float, float]
+    error: float | None
+    sigma_axes: tuple[float, float] | None
+    wall_s: float
+    criterion: str
+    journal: str
+    bearings: int
+    reason: str = ""
+    truth: list = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"steps": self.steps, "error": self.error, "criterion": self.criterion, "wall_s": self.wall_s,
+                "completed": self.completed, "estimate": self.estimate, "source": self.source,
+                "sigma_axes_1sigma": self.sigma_axes, "bearings": self.bearings, "journal": self.journal,
+                "reason": self.reason}
+
+    def table(self) -> str:
+        est = "-" if self.estimate is None else f"({self.estimate[0]:.4f}, {self.estimate[1]:.4f}) m"
+        axes = "-" if self.sigma_axes is None else f"{self.sigma_axes[0]:.4f} m x {self.sigma_axes[1]:.4f} m"
+        rows = [("estimate", est), ("true source", f"({self.source[0]:.4f}, {self.source[1]:.4f}) m"),
+                ("error", "-" if self.error is None else f"{self.error:.4f} m"),
+                ("covariance ellipse (1 sigma)", axes), ("steps", str(self.steps)),
+                ("bearings", str(self.bearings)), ("criterion", self.criterion),
+                ("wall time", f"{self.wall_s:.1f} s"),
+                ("mission", "completed" if self.completed else f"not completed: {self.reason}"),
+                ("journal", self.journal)]
+        w = max(len(k) for k, _ in rows)
+        return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def run_demo_mission(opts: DemoOptions) -> DemoResult:
+    from robustloc.sim.scenarios import load_scenario
+    from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+
+    scenario = load_scenario(opts.scenario)
+    opts.out.mkdir(parents=True, exist_ok=True)
+    journal = opts.out / "journal.db"
+    for suffix in ("", "-wal", "-shm"):
+        p = Path(str(journal) + suffix)
+        if p.exists():
+            p.unlink()
+    config = ServiceConfig(prefix=opts.prefix, vehicles=(1,), scenario=opts.scenario, criterion=opts.criterion,
+                           candidates=opts.candidates, estimator=opts.estimator, guard=opts.guard,
+                           max_steps=opts.steps, journal=str(journal))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    truth: list[dict] = []
+    last: dict[str, Any] = {}
+    progress_lock = threading.Lock()
+    bar = None
+    if not opts.quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=opts.steps, desc="mission steps", unit="step", disable=not sys.stderr.isatty())
+
+    t0 = time.monotonic()
+    svc_session = open_session(ZenohSettings(listen=(endpoint,)))
+    veh_session = None
+    try:
+        veh_session = open_session(ZenohSettings(connect=(endpoint,)))
+
+        def on_estimate(sample):
+            try:
+                e = Estimate.from_bytes(sample.payload.to_bytes())
+            except RobustlocError:
+                return
+            with progress_lock:
+                last["estimate"] = e
+
+        def on_truth(sample):
+            try:
+                truth.append(json.loads(sample.payload.to_bytes()))
+            except ValueError:
+                pass
+
+        subs = [svc_session.declare_subscriber(keys.estimate(opts.prefix), on_estimate),
+                svc_session.declare_subscriber(keys.sim_truth(opts.prefix), on_truth)]
+        bridge = None
+        sim = SitlVehicle(scenario, SitlConfig(vehicle=1, seed=opts.seed, lockstep=True, prefix=opts.prefix,
+                                               camera=opts.camera), session=veh_session)
+        if opts.camera:
+            from robustloc.bridges.vision import VisionBridge
+            bridge = VisionBridge(veh_session, 1, opts.prefix)
+        with Service(config, session=svc_session) as svc:
+            with sim:
+                deadline = time.monotonic() + opts.timeout
+                done_steps = 0
+                while time.monotonic() < deadline:
+                    finished = svc.wait(timeout=0.1)
+                    with svc._snapshot_lock:
+                        mission = dict(svc._state.get("mission", {}))
+                    steps = sum(mission.get("steps", {}).values()) if mission else 0
+                    if bar is not None and steps > done_steps:
+                        bar.update(steps - done_steps)
+                    done_steps = steps
+                    if finished:
+                        break
+                    if svc.error is not None:
+                        raise RobustlocError(f"service worker died: {svc.error}")
+                with svc._snapshot_lock:
+                    state = dict(svc._state)
+        if bridge is not None:
+            bridge.close()
+        for s in subs:
+            s.undeclare()
+    finally:
+        if bar is not None:
+            bar.close()
+        if veh_session is not None:
+            veh_session.close()
+        svc_session.close()
+    wall = time.monotonic() - t0
+    mission = state.get("mission", {})
+    est = state.get("estimate") or {}
+    src = tuple(float(c) for c in scenario.source)
+    estimate = tuple(est["source"]) if est.get("source") else None
+    error = None if estimate is None else float(math.dist(estimate, src))
+    axes = None
+    if est.get("source_cov"):
+        ev = np.linalg.eigvalsh(np.asarray(est["source_cov"]))
+        axes = (float(math.sqrt(max(ev[1], 0))), float(math.sqrt(max(ev[0], 0))))
+    result = DemoResult(completed=mission.get("state") == "completed", steps=sum(mission.get("steps", {}).values()),
+                        estimate=estimate, source=src, error=error, sigma_axes=axes, wall_s=round(wall, 2),
+                        criterion=opts.criterion, journal=str(journal), bearings=int(est.get("bearings") or 0),
+                        reason=mission.get("reason", ""), truth=truth)
+    (opts.out / "result.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
+    plot_trajectory(result, est.get("source_cov"), opts.out / "trajectory.png", scenario)
+    return result
+
+
+def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
+    # world frame: x north, y east; plot east to the right, north up
+    pts = [(r["x"], r["y"]) for r in result.truth if "x" in r]
+    bel = [tuple(r["believed"][:2]) for r in result.truth if "believed" in r]
+    if pts:
+        a = np.asarray(pts)
+        ax.plot(a[:, 1], a[:, 0], "-", color="C0", lw=1.5, label="true path")
+    if bel:
+        b = np.asarray(bel)
+        ax.plot(b[:, 1], b[:, 0], "--", color="C7", lw=1.0, label="odometry belief")
+    ax.plot(scenario.start[1], scenario.start[0], "ks", label="start")
+    ax.plot(result.source[1], result.source[0], "r*", ms=14, label="true source")
+    if result.estimate is not None:
+        ax.plot(result.estimate[1], result.estimate[0], "x", color="C2", ms=10, mew=2, label="estimate")
+        if cov is not None:
+            c = np.asarray(cov)[::-1, ::-1]   # (east, north) order for the plot
+            w, v = np.linalg.eigh(c)
+            t = np.linspace(0, 2 * np.pi, 100)
+            ell = (v @ (np.sqrt(np.maximum(w, 0))[:, None] * 3 * np.vstack([np.cos(t), np.sin(t)])))
+            ax.plot(result.estimate[1] + ell[0], result.estimate[0] + ell[1], color="C2", lw=1,
+                    label="3-sigma ellipse")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("east y [m]")
+    ax.set_ylabel("north x [m]")
+    err = "-" if result.error is None else f"{result.error:.4f} m"
+    ax.set_title(f"robustloc demo: {scenario.name}, {result.criterion}, {result.steps} steps, error {err}")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,85 @@
+"""``robustloc sim``: run the SITL rover (STYLE §8: thin over :class:`SitlVehicle`)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import signal
+import threading
+from typing import Any
+
+from robustloc.errors import ConfigError
+from robustloc.sim.scenarios import PRESETS, load_scenario
+from robustloc.sim.vehicle import LOCKSTEP_TICK_US, SitlConfig, SitlVehicle
+
+logger = logging.getLogger(__name__)
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        return name.strip().upper(), float(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"parameter {name}: {value!r} is not a number") from exc
+
+
+def register(subparsers: Any) -> None:
+    from robustloc.bridges.zenoh_session import add_zenoh_arguments
+
+    p = subparsers.add_parser(
+        "sim", help="run the SITL rover (MAVLink 2, ArduPilot Rover behaviour)",
+        description="Software-in-the-loop rover: MAVLink 2 over Zenoh (<prefix>/<vehicle>/mavlink/{in,out}) "
+                    "and/or pymavlink UDP/TCP; goniometer bearings on <prefix>/<vehicle>/bearing, "
+                    "ground truth on <prefix>/sim/truth.")
+    p.add_argument("--scenario", default="paper-2016",
+                   help=f"preset ({', '.join(PRESETS)}) or a .toml file (default: paper-2016)")
+    p.add_argument("--vehicle", type=int, default=1, help="MAVLink system id (default 1)")
+    p.add_argument("--udp", action="append", default=[], metavar="DEVICE",
+                   help="pymavlink device, e.g. udpout:127.0.0.1:14550, udpin:0.0.0.0:14551, tcpin:0.0.0.0:5760 "
+                        "(repeatable)")
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
+                       help="simulated time, as fast as possible while driving; deterministic for a seed (default)")
+    clock.add_argument("--realtime", dest="lockstep", action="store_false", help="simulated time = wall clock")
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default: random, logged)")
+    p.add_argument("--camera", action="store_true", help="also publish rendered camera frames on <prefix>/<vehicle>/camera")
+    p.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE",
+                   help="parameter default, e.g. FS_GCS_ENABLE=1 (repeatable)")
+    p.add_argument("--prefix", default="robustloc", help="Zenoh key prefix (default robustloc)")
+    p.add_argument("--no-zenoh", action="store_true", help="no Zenoh session: MAVLink over --udp only")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    if args.no_zenoh and not args.udp:
+        raise ConfigError("sim: with --no-zenoh give at least one --udp device")
+    config = SitlConfig(vehicle=args.vehicle, seed=args.seed, lockstep=args.lockstep, tick_us=LOCKSTEP_TICK_US,
+                        udp=tuple(args.udp), prefix=args.prefix, camera=args.camera, params=tuple(args.param))
+    stop = threading.Event()
+    with contextlib.ExitStack() as stack:
+        session = None
+        if not args.no_zenoh:
+            from robustloc.bridges.zenoh_session import open_session, settings_from_args
+
+            session = stack.enter_context(open_session(settings_from_args(args)))
+        vehicle = SitlVehicle(scenario, config, session=session)
+        logger.info("sim: vehicle %d, scenario %s, %s, seed entropy %d", args.vehicle, scenario.name,
+                    "lockstep" if args.lockstep else "realtime", vehicle.rover.seed_sequence.entropy)
+        previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, lambda *_: stop.set())
+        try:
+            with vehicle:
+                print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}) running; Ctrl-C to stop", flush=True)
+                stop.wait(args.duration)
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+    return 0

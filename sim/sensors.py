@@ -1,0 +1,125 @@
+"""Simulated sensors of the SITL rover: goniometer and camera.
+
+Both look at the *true* geometry (true position and heading of the robot, true
+source), never at the rover's dead-reckoned belief. Frames (DESIGN §2): world =
+LOCAL_NED plane, x north, y east, metres; angles in rad from +x toward +y.
+
+The goniometer is the paper's sensor (Massein et al. 2016 §3.3): azimuth of the
+source with a bounded-uniform error, ``m = atan2(s - u) + e``, ``e ~ U(-b, b)``,
+reported with ``sigma = b / sqrt(3)``. In ``body`` frame the robot's true heading is
+subtracted: ``m = atan2(s - u) - theta + e``.
+
+Every draw comes from the generator handed in, one draw per reading, so a seeded run
+is reproducible whatever the wall-clock timing.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from robustloc.errors import InputError
+from robustloc.graphs.models import azimuth, uniform_std, wrap_angle
+
+logger = logging.getLogger(__name__)
+
+FRAMES = ("world", "body")
+
+#: rad, floor of the reported sigma when the error bound is 0
+MIN_SIGMA = 1e-9
+
+
+@dataclass(frozen=True)
+class BearingReading:
+    """One goniometer reading.
+
+    ``time``: simulated time, s (same clock as LOCAL_POSITION_NED.time_boot_ms / 1000);
+    ``azimuth``: measured bearing, rad, wrapped to (-pi, pi], in ``frame``;
+    ``true_azimuth``: the error-free value in the same frame (truth, evaluation only);
+    ``sigma``: standard deviation of the error model, rad (bound / sqrt(3)).
+    """
+
+    vehicle: int
+    time: float
+    azimuth: float
+    frame: str
+    sigma: float
+    true_azimuth: float
+    seq: int
+    sensor: str = "goniometer"
+
+    def to_message(self) -> Any:
+        """The wire message (:class:`robustloc.bridges.messages.Bearing`), without the truth."""
+        from robustloc.bridges.messages import Bearing
+
+        # the wire demands sigma > 0: an error-free sensor (bound 0) reports a tiny sigma
+        return Bearing(vehicle=self.vehicle, time=self.time, azimuth=self.azimuth, frame=self.frame,
+                       sigma=max(self.sigma, MIN_SIGMA), sensor=self.sensor, seq=self.seq)
+
+
+class Goniometer:
+    """Bearing sensor with a bounded-uniform error (paper: +-10 deg).
+
+    ``source``: true source position (m, world); ``frame``: ``"world"`` (azimuth) or
+    ``"body"`` (bearing relative to the robot's heading); ``rng``: the only source of
+    randomness (one ``uniform`` draw per reading).
+    """
+
+    def __init__(self, source, frame: str, rng: np.random.Generator) -> None:
+        if frame not in FRAMES:
+            raise InputError(f"goniometer frame must be one of {FRAMES}, got {frame!r}")
+        self.source = np.asarray(source, dtype=float)
+        self.frame = frame
+        self._rng = rng
+        self._seq = 0
+
+    def true_bearing(self, position, heading: float) -> float:
+        """Error-free reading at the true pose (rad, in ``self.frame``)."""
+        m = azimuth(self.source, position)
+        return wrap_angle(m - heading) if self.frame == "body" else wrap_angle(m)
+
+    def measure(self, vehicle: int, time: float, position, heading: float, bound: float) -> BearingReading:
+        """One reading at true ``position`` (m) / ``heading`` (rad) with error bound ``bound`` (rad)."""
+        if not (math.isfinite(bound) and bound >= 0.0):
+            raise InputError(f"bearing error bound must be finite and >= 0, got {bound!r}")
+        truth = self.true_bearing(position, heading)
+        err = float(self._rng.uniform(-bound, bound))
+        reading = BearingReading(vehicle=vehicle, time=float(time), azimuth=wrap_angle(truth + err),
+                                 frame=self.frame, sigma=uniform_std(bound), true_azimuth=truth,
+                                 seq=self._seq)
+        self._seq += 1
+        return reading
+
+
+class CameraSensor:
+    """Renders frames of the source with the bridges' renderer from the true geometry.
+
+    The picture shows the source at the true bearing plus the scenario's
+    bounded-uniform error (the vision bridge measures it back), in the scenario's
+    frame: ``body`` (azimuth 0 = the robot's heading) or ``world`` (a north-up
+    panorama). ``model``: a camera model of :mod:`robustloc.bridges.vision`
+    (``Equirectangular360()`` by default). The header's ``heading`` is the robot's
+    believed heading (what it would report), rad, world frame.
+    """
+
+    def __init__(self, source, frame: str, rng: np.random.Generator, model: Any = None) -> None:
+        from robustloc.bridges import vision
+
+        self._vision = vision
+        self.model = model if model is not None else vision.Equirectangular360()
+        self._gonio = Goniometer(source, frame, rng)
+        self._rng = rng
+
+    def capture(self, vehicle: int, time: float, position, heading: float, bound: float,
+                reported_heading: float | None = None) -> tuple[BearingReading, bytes]:
+        """(the reading the picture shows, encoded frame bytes) at the true pose."""
+        reading = self._gonio.measure(vehicle, time, position, heading, bound)
+        image = self._vision.render_frame(reading.azimuth, self.model, self._rng)
+        meta = self._vision.FrameMeta(time=float(time), vehicle=vehicle, camera=self.model, frame=reading.frame,
+                                      heading=None if reported_heading is None else float(reported_heading),
+                                      seq=reading.seq)
+        return reading, self._vision.encode_frame(image, meta)

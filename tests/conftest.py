@@ -1,0 +1,94 @@
+"""Shared pytest helpers: free ports, waiting on conditions, a pair of real Zenoh sessions.
+
+- ``free_port(kind="tcp")``: an unused 127.0.0.1 port (tcp or udp).
+- ``wait_until(predicate, timeout)``: poll a condition with a deadline (no fixed sleeps).
+- ``zenoh_pair`` fixture: two real Zenoh peer sessions connected over
+  ``tcp/127.0.0.1:<free port>`` with multicast scouting off; yields a ``ZenohPair``
+  (``.a`` listens, ``.b`` connects, ``.endpoint`` is the locator).
+- ``zenoh_session`` fixture: one in-process session with no endpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import pytest
+import zenoh
+
+
+def free_port(kind: str = "tcp") -> int:
+    """An unused port on 127.0.0.1 (``kind`` "tcp" or "udp")."""
+    sock_type = socket.SOCK_STREAM if kind == "tcp" else socket.SOCK_DGRAM
+    with socket.socket(socket.AF_INET, sock_type) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate: Callable[[], Any], timeout: float = 5.0, interval: float = 0.01) -> Any:
+    """Return the first truthy ``predicate()`` value within ``timeout`` s, else the last (falsy) one."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value or time.monotonic() >= deadline:
+            return value
+        time.sleep(interval)
+
+
+def zenoh_config(listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> zenoh.Config:
+    """Peer-mode config, multicast scouting off, explicit endpoints only."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+@dataclass
+class ZenohPair:
+    a: zenoh.Session  # listens on endpoint
+    b: zenoh.Session  # connects to endpoint
+    endpoint: str
+
+
+def open_zenoh_pair(timeout: float = 10.0) -> ZenohPair:
+    """Open two connected sessions; retries with a new port if the first is taken."""
+    last_error: Exception | None = None
+    for _ in range(3):
+        endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
+        try:
+            a = zenoh.open(zenoh_config(listen=(endpoint,)))
+        except zenoh.ZError as exc:  # port grabbed between free_port() and bind
+            last_error = exc
+            continue
+        b = zenoh.open(zenoh_config(connect=(endpoint,)))
+        if wait_until(lambda: list(b.info.peers_zid()) and list(a.info.peers_zid()), timeout):
+            return ZenohPair(a, b, endpoint)
+        b.close()
+        a.close()
+        last_error = TimeoutError(f"zenoh sessions did not connect over {endpoint} within {timeout} s")
+    raise RuntimeError(f"cannot open a zenoh pair: {last_error}")
+
+
+@pytest.fixture
+def zenoh_pair() -> Iterator[ZenohPair]:
+    pair = open_zenoh_pair()
+    try:
+        yield pair
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+@pytest.fixture
+def zenoh_session() -> Iterator[zenoh.Session]:
+    session = zenoh.open(zenoh_config())
+    try:
+        yield session
+    finally:
+        session.close()

@@ -1,0 +1,144 @@
+"""MavlinkLink over two real Zenoh sessions (tcp/127.0.0.1, scouting off)."""
+
+from __future__ import annotations
+
+import os
+import struct
+import threading
+
+import pytest
+from conftest import wait_until
+
+from robustloc.bridges.framing import split_frames
+from robustloc.bridges.mavlink_link import MavlinkLink, new_mavlink
+from robustloc.errors import InputError, TransportError
+
+MAV_TYPE_GROUND_ROVER = 10
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+
+
+@pytest.fixture
+def links(zenoh_pair):
+    vehicle = MavlinkLink(zenoh_pair.a, 1, side="vehicle", source_system=1, source_component=1)
+    gcs = MavlinkLink(zenoh_pair.b, 1, side="gcs", source_system=255, source_component=190)
+    assert vehicle.wait_for_peer(5.0) and gcs.wait_for_peer(5.0)
+    yield vehicle, gcs
+    gcs.close()
+    vehicle.close()
+
+
+def heartbeat(link):
+    return link.mav.heartbeat_encode(MAV_TYPE_GROUND_ROVER, MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 15, 4)
+
+
+def test_keys_follow_side(zenoh_session):
+    with MavlinkLink(zenoh_session, 3, side="vehicle", prefix="fleet", source_system=3, source_component=1) as v:
+        assert (v.tx_key, v.rx_key) == ("fleet/3/mavlink/out", "fleet/3/mavlink/in")
+    with MavlinkLink(zenoh_session, 3, side="gcs", source_system=255, source_component=1) as g:
+        assert (g.tx_key, g.rx_key) == ("robustloc/3/mavlink/in", "robustloc/3/mavlink/out")
+    with pytest.raises(InputError):
+        MavlinkLink(zenoh_session, 3, side="router", source_system=1, source_component=1)
+
+
+def test_send_and_receive_both_ways(links):
+    vehicle, gcs = links
+    frame = vehicle.send(heartbeat(vehicle))
+    assert frame[0] == 0xFD  # MAVLink 2
+    msg = gcs.recv_match("HEARTBEAT", timeout=5.0)
+    assert msg is not None
+    assert (msg.get_srcSystem(), msg.get_srcComponent()) == (1, 1)
+    assert msg.type == MAV_TYPE_GROUND_ROVER and msg.custom_mode == 15
+    assert bytes(msg.get_msgbuf()) == frame  # raw frame crossed unchanged
+
+    gcs.send(gcs.mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    cmd = vehicle.recv_match("COMMAND_LONG", timeout=5.0)
+    assert cmd is not None and cmd.command == 400 and cmd.param1 == 1.0 and cmd.get_srcSystem() == 255
+    assert vehicle.stats["received"] == 1 and gcs.stats["received"] == 1
+
+
+def test_callbacks_and_sequence_numbers(links):
+    vehicle, gcs = links
+    seen, done = [], threading.Event()
+
+    def on_msg(msg):
+        seen.append(msg.get_seq())
+        if len(seen) == 5:
+            done.set()
+
+    gcs.add_callback(on_msg)
+    for _ in range(5):
+        vehicle.send(heartbeat(vehicle))
+    assert done.wait(5.0)
+    assert seen == [0, 1, 2, 3, 4]
+
+
+def _unknown_id_frame(msgid: int = 0xABCDE) -> bytes:
+    payload = b"\x01\x02\x03"
+    header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, 0, 1, 1, msgid & 0xFFFF, msgid >> 16)
+    return header + payload + b"\x00\x00"
+
+
+def test_bad_frames_are_counted_and_dropped(links):
+    vehicle, gcs = links
+    good = vehicle.pack(heartbeat(vehicle))
+    bad_crc = bytearray(good)
+    bad_crc[-1] ^= 0xFF
+    bad_payload = bytearray(good)
+    bad_payload[12] ^= 0x55  # payload byte flipped: CRC no longer matches
+    cases = {
+        "bad_crc": [bytes(bad_crc), bytes(bad_payload)],
+        "truncated": [good[:-3], good[:5]],
+        "garbage": [b"\x00" + os.urandom(40).replace(b"\xfd", b"\x00").replace(b"\xfe", b"\x00")],
+        "unknown_id": [_unknown_id_frame()],
+    }
+    for frames in cases.values():
+        for frame in frames:
+            vehicle.send_raw(frame)
+    vehicle.send(heartbeat(vehicle))  # the link must still work after all that
+    assert gcs.recv_match("HEARTBEAT", timeout=5.0) is not None
+    stats = wait_until(lambda: (s := gcs.stats)["bad_crc"] >= 2 and s or None, 5.0)
+    assert stats, gcs.stats
+    for name, frames in cases.items():
+        assert stats[name] == len(frames), (name, stats)
+    assert stats["received"] == 1
+    assert gcs.recv(timeout=0.05) is None  # nothing bad was queued
+
+
+def test_several_frames_in_one_sample_are_split(links):
+    vehicle, gcs = links
+    blob = vehicle.pack(heartbeat(vehicle)) + vehicle.pack(vehicle.mav.system_time_encode(1, 2))
+    chunks, used = split_frames(blob)
+    assert used == len(blob) and [c.error for c in chunks] == [None, None]
+    vehicle.send_raw(blob)
+    assert gcs.recv_match("HEARTBEAT", timeout=5.0) is not None
+    assert gcs.recv_match("SYSTEM_TIME", timeout=5.0) is not None
+
+
+def test_callback_errors_do_not_kill_the_link(links):
+    vehicle, gcs = links
+
+    def broken(msg):
+        raise RuntimeError("user bug")
+
+    gcs.add_callback(broken)
+    vehicle.send(heartbeat(vehicle))
+    vehicle.send(heartbeat(vehicle))
+    assert gcs.recv(timeout=5.0) is not None and gcs.recv(timeout=5.0) is not None
+    assert gcs.stats["callback_errors"] == 2
+
+
+def test_recv_timeout_and_closed_link(zenoh_session):
+    link = MavlinkLink(zenoh_session, 1, side="gcs", source_system=255, source_component=1)
+    assert link.recv(timeout=0.05) is None
+    link.close()
+    link.close()  # idempotent
+    with pytest.raises(TransportError):
+        link.send(heartbeat(link))
+    with pytest.raises(InputError):
+        link.send_raw("not bytes")  # type: ignore[arg-type]
+
+
+def test_new_mavlink_builds_mavlink2():
+    mav = new_mavlink(42, 7)
+    frame = mav.heartbeat_encode(10, 3, 0, 0, 0).pack(mav)
+    assert frame[0] == 0xFD and frame[5] == 42 and frame[6] == 7

@@ -1,0 +1,149 @@
+"""JSON messages and Zenoh keys of robustloc.bridges."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from robustloc.bridges import keys
+from robustloc.bridges.messages import (
+    SCHEMA_VERSION, Bearing, Diagnostics, Estimate, MessageError, Plan, Rejection, decode_message, wrap_angle,
+)
+from robustloc.errors import InputError, WireError
+
+SAMPLES = [
+    Bearing(vehicle=1, time=12.5, azimuth=0.75, frame="world", sigma=0.1, sensor="goniometer", seq=7),
+    Bearing(vehicle=2, time=0.0, azimuth=-3.0, frame="body", sigma=1e-3, sensor="camera"),
+    Estimate(step=3, time=4.0, source=(0.1, 0.95), source_cov=((0.01, 0.002), (0.002, 0.03)),
+             poses={1: (0.0, 0.01, 1.2), 2: (1.0, -2.0, -0.5)}, criterion="posterior-D", criterion_value=0.0123,
+             observable=True, reason="", timings={"update": 0.002, "plan": 0.01}),
+    Estimate(step=0, time=0.0, source=None, source_cov=None, observable=False, reason="one bearing only"),
+    Plan(vehicle=1, step=4, heading=1.5, target=(0.02, 0.03, 0.0), criterion="uncertainty-D", score=-2.5, time=3.0),
+    Diagnostics(counters={"bearings": 10, "no_blob": 2},
+                last_rejections=(Rejection("robustloc/1/camera", "no_blob", 1.5),), component="vision-bridge/1",
+                time=9.0),
+    Diagnostics(counters={}),
+]
+
+
+@pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip(message):
+    data = message.to_bytes()
+    obj = json.loads(data.decode("utf-8"))
+    assert obj["schema"] == SCHEMA_VERSION and obj["type"] == message.TYPE
+    again = type(message).from_bytes(data)
+    assert again == message
+    assert decode_message(data) == message
+
+
+@pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)
+def test_unknown_fields_are_ignored(message):
+    obj = json.loads(message.to_bytes())
+    obj["added_in_a_later_version"] = {"x": [1, 2]}
+    assert type(message).from_bytes(json.dumps(obj).encode()) == message
+
+
+def test_bearing_azimuth_is_wrapped():
+    b = Bearing(vehicle=1, time=0.0, azimuth=3 * math.pi / 2, frame="world", sigma=0.1)
+    assert b.azimuth == pytest.approx(-math.pi / 2)
+    assert wrap_angle(-math.pi) == math.pi
+    assert Bearing.from_bytes(b.to_bytes()).azimuth == pytest.approx(-math.pi / 2)
+
+
+def _bearing_dict(**changes):
+    obj = json.loads(SAMPLES[0].to_bytes())
+    obj.update(changes)
+    return obj
+
+
+@pytest.mark.parametrize("field", ["vehicle", "time", "azimuth", "frame", "sigma"])
+def test_missing_required_field_is_named(field):
+    obj = _bearing_dict()
+    del obj[field]
+    with pytest.raises(MessageError, match=field):
+        Bearing.from_bytes(json.dumps(obj).encode())
+
+
+@pytest.mark.parametrize("raw, field", [
+    (b'{"type":"bearing","schema":1,"vehicle":1,"time":NaN,"azimuth":0,"frame":"world","sigma":0.1}', "NaN"),
+    (b'{"type":"bearing","schema":1,"vehicle":1,"time":0,"azimuth":Infinity,"frame":"world","sigma":0.1}', "Infinity"),
+    (json.dumps(_bearing_dict(sigma=-0.1)).encode(), "sigma"),
+    (json.dumps(_bearing_dict(frame="ned")).encode(), "frame"),
+    (json.dumps(_bearing_dict(time="soon")).encode(), "time"),
+    (json.dumps(_bearing_dict(vehicle=True)).encode(), "vehicle"),
+])
+def test_bad_values_rejected(raw, field):
+    with pytest.raises(MessageError, match=field):
+        Bearing.from_bytes(raw)
+
+
+@pytest.mark.parametrize("raw, why", [
+    (b"\xff\xfe", "UTF-8"),
+    (b"{not json", "JSON"),
+    (b"[1, 2]", "object"),
+    (json.dumps(_bearing_dict(type="plan")).encode(), "type"),
+    (json.dumps(_bearing_dict(schema=SCHEMA_VERSION + 1)).encode(), "schema"),
+    (json.dumps({k: v for k, v in _bearing_dict().items() if k != "schema"}).encode(), "schema"),
+])
+def test_bad_payloads_rejected(raw, why):
+    with pytest.raises(WireError, match=why):
+        Bearing.from_bytes(raw)
+
+
+def test_non_finite_rejected_at_construction():
+    with pytest.raises(MessageError, match="time"):
+        Bearing(vehicle=1, time=float("nan"), azimuth=0.0, frame="world", sigma=0.1)
+    with pytest.raises(MessageError, match=r"source\[1\]"):
+        Estimate(step=1, time=0.0, source=(0.0, float("inf")), source_cov=((1, 0), (0, 1)))
+    with pytest.raises(MessageError, match=r"target\[2\]"):
+        Plan(vehicle=1, step=1, heading=0.0, target=(0.0, 0.0, float("nan")), criterion="D", score=1.0)
+    with pytest.raises(MessageError, match="source_cov"):
+        Estimate(step=1, time=0.0, source=(0.0, 1.0), source_cov=None, observable=True)
+    with pytest.raises(MessageError, match="counters"):
+        Diagnostics(counters={"x": 1.5})
+
+
+def test_estimate_missing_observable_and_bad_pose():
+    obj = json.loads(SAMPLES[2].to_bytes())
+    del obj["observable"]
+    with pytest.raises(MessageError, match="observable"):
+        Estimate.from_bytes(json.dumps(obj))
+    obj = json.loads(SAMPLES[2].to_bytes())
+    obj["poses"]["1"] = [0.0, 1.0]
+    with pytest.raises(MessageError, match=r"poses\[1\]"):
+        Estimate.from_bytes(json.dumps(obj))
+
+
+def test_decode_message_unknown_type():
+    with pytest.raises(MessageError, match="unknown message type"):
+        decode_message(b'{"type":"weather","schema":1}')
+
+
+def test_keys():
+    assert keys.mavlink_in("robustloc", 1) == "robustloc/1/mavlink/in"
+    assert keys.mavlink_out("fleet/a", 7) == "fleet/a/7/mavlink/out"
+    assert keys.bearing("robustloc", 2) == "robustloc/2/bearing"
+    assert keys.camera("robustloc", 2) == "robustloc/2/camera"
+    assert keys.estimate("p") == "p/estimate" and keys.plan("p") == "p/plan" and keys.diagnostics("p") == "p/diagnostics"
+    assert keys.service_queryable("p", "state") == "p/service/state"
+    assert keys.sim_truth("p") == "p/sim/truth"
+    for bad_prefix in ("", "a/*", "a//b", "/a", "a/"):
+        with pytest.raises(InputError):
+            keys.bearing(bad_prefix, 1)
+    for bad_vehicle in (0, 256, True, "1"):
+        with pytest.raises(InputError):
+            keys.bearing("p", bad_vehicle)
+    with pytest.raises(InputError):
+        keys.service_queryable("p", "shutdown")
+
+
+def test_diagnostics_rejection_entries_checked():
+    obj = json.loads(SAMPLES[5].to_bytes())
+    del obj["last_rejections"][0]["reason"]
+    with pytest.raises(MessageError, match=r"last_rejections\[0\].reason"):
+        Diagnostics.from_bytes(json.dumps(obj))
+    obj["last_rejections"] = ["not an object"]
+    with pytest.raises(MessageError, match=r"last_rejections\[0\]"):
+        Diagnostics.from_bytes(json.dumps(obj))

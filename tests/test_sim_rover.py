@@ -1,0 +1,463 @@
+"""SITL rover over real UDP with a real pymavlink client (issue 5)."""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from robustloc.errors import ConfigError, InputError
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.vehicle import (GUIDED, HOLD, POSITION_ONLY_MASK, Rover, SitlConfig, SitlVehicle,
+                                   default_params)
+
+PAPER = PRESETS["paper-2016"]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Gcs:
+    """A pymavlink ground station on ``device``: own heartbeat at 4 Hz, every received message kept.
+
+    ``recv(type, cond, timeout, since)`` finds the first matching message received at or
+    after history index ``since`` (default: the cursor, set when a message is sent and
+    moved past each message found).
+    """
+
+    def __init__(self, device: str, sysid: int = 255, compid: int = 190) -> None:
+        self.conn = mavutil.mavlink_connection(device, source_system=sysid, source_component=compid)
+        self.conn.mav = M.MAVLink(self.conn, srcSystem=sysid, srcComponent=compid)
+        self.conn.WIRE_PROTOCOL_VERSION = "2.0"
+        self.lock = threading.Lock()
+        self.heartbeats = threading.Event()
+        self.heartbeats.set()
+        self._paused = threading.Event()
+        self.last_heartbeat = 0.0
+        self.history: list = []
+        self.cursor = 0
+        self._cv = threading.Condition()
+        self._closed = threading.Event()
+        self._threads = [threading.Thread(target=self._beat, daemon=True),
+                         threading.Thread(target=self._read, daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    def _beat(self) -> None:
+        while not self._closed.is_set():
+            if self.heartbeats.is_set():
+                with self.lock:
+                    self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                    self.last_heartbeat = time.monotonic()
+            else:
+                self._paused.set()
+            self._closed.wait(0.25)
+
+    def pause_heartbeats(self) -> float:
+        """Stop our heartbeat; returns the wall time of the last one sent."""
+        self._paused.clear()
+        self.heartbeats.clear()
+        assert self._paused.wait(2.0)
+        return self.last_heartbeat
+
+    def _read(self) -> None:
+        while not self._closed.is_set():
+            m = self.conn.recv_match(blocking=True, timeout=0.05)
+            if m is not None and m.get_type() != "BAD_DATA":
+                with self._cv:
+                    self.history.append(m)
+                    self._cv.notify_all()
+
+    def mark(self) -> int:
+        with self._cv:
+            self.cursor = len(self.history)
+            return self.cursor
+
+    def send(self, name: str, *args) -> None:
+        self.mark()
+        with self.lock:
+            getattr(self.conn.mav, name + "_send")(*args)
+
+    def recv(self, mtype, cond=lambda m: True, timeout: float = 3.0, since: int | None = None,
+             advance: bool = True):
+        """First match at/after ``since`` (default: the cursor); ``advance`` moves the cursor past it."""
+        types = (mtype,) if isinstance(mtype, str) else tuple(mtype)
+        i = self.cursor if since is None else since
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                while i < len(self.history):
+                    m = self.history[i]
+                    i += 1
+                    if m.get_type() in types and cond(m):
+                        if advance:
+                            self.cursor = i
+                        return m
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cv.wait(left)
+
+    def command(self, command: int, *params: float, timeout: float = 3.0):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send("command_long", 1, 1, command, 0, *p)
+        return self.recv("COMMAND_ACK", lambda m: m.command == command, timeout, advance=False)
+
+    def target(self, x: float, y: float, mask: int = POSITION_ONLY_MASK, frame: int = M.MAV_FRAME_LOCAL_NED) -> None:
+        self.send("set_position_target_local_ned", 0, 1, 1, frame, mask, x, y, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+    def close(self) -> None:
+        self._closed.set()
+        for t in self._threads:
+            t.join(2)
+        self.conn.close()
+
+
+@pytest.fixture
+def sitl_factory():
+    made = []
+
+    def make(seed=7, scenario=PAPER, params=(), lockstep=True):
+        port = free_udp_port()
+        truth: list[bytes] = []
+        bearings: queue.Queue = queue.Queue()
+        v = SitlVehicle(scenario, SitlConfig(seed=seed, lockstep=lockstep, udp=(f"udpin:127.0.0.1:{port}",),
+                                             params=tuple(params)))
+        v.add_truth_sink(truth.append)
+        v.add_bearing_sink(bearings.put)
+        v.start()
+        gcs = Gcs(f"udpout:127.0.0.1:{port}")
+        made.append((v, gcs))
+        # the rover answers as soon as it has heard us (telemetry at 10 Hz, heartbeat at 1 Hz)
+        assert gcs.recv(("HEARTBEAT", "ATTITUDE"), lambda m: m.get_srcSystem() == 1, timeout=5, since=0) is not None
+        return v, gcs, truth, bearings
+
+    yield make
+    for v, gcs in made:
+        gcs.close()
+        v.stop()
+
+
+def guided_armed(gcs: Gcs) -> None:
+    ack = gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+    ack = gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+
+
+def test_pymavlink_client_full_session(sitl_factory):
+    v, gcs, truth, bearings = sitl_factory()
+    hb = gcs.recv("HEARTBEAT", lambda m: m.get_srcSystem() == 1)
+    assert hb.type == M.MAV_TYPE_GROUND_ROVER and hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+
+    # every parameter once, count and index consistent
+    gcs.send("param_request_list", 1, 1)
+    seen = {}
+    while True:
+        m = gcs.recv("PARAM_VALUE", timeout=2)
+        assert m is not None, f"parameter download stalled after {len(seen)}"
+        seen[m.param_index] = m
+        if len(seen) == m.param_count:
+            break
+    count = len(default_params(PAPER, 1))
+    assert sorted(seen) == list(range(count))
+    assert {m.param_count for m in seen.values()} == {count}
+    names = {m.param_id: m for m in seen.values()}
+    for name in ("FS_GCS_ENABLE", "FS_TIMEOUT", "FS_ACTION", "WP_SPEED", "SIM_BRG_ERR", "SIM_HDG_ERR"):
+        assert name in names
+    assert names["FS_TIMEOUT"].param_type == M.MAV_PARAM_TYPE_REAL32
+    assert names["SIM_BRG_ERR"].param_value == pytest.approx(10.0)
+
+    guided_armed(gcs)
+    hb = gcs.recv("HEARTBEAT", lambda m: m.custom_mode == GUIDED and m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+    assert hb is not None and hb.system_status == M.MAV_STATE_ACTIVE
+
+    targets = [(0.01, 0.0), (0.01, 0.01), (0.02, 0.015)]
+    for i, (x, y) in enumerate(targets):
+        gcs.target(x, y)
+        pos = gcs.recv("LOCAL_POSITION_NED", lambda m: math.hypot(m.x - x, m.y - y) < 1e-6, timeout=3)
+        assert pos is not None, f"never converged to target {i}"
+        b = bearings.get(timeout=2)
+        # the bearing carries the pose's timestamp (sim time), after that pose was reported
+        assert b.time == pytest.approx(pos.time_boot_ms / 1000.0, abs=1e-9)
+        assert b.seq == i
+    # the truth is not what the odometry believes (1 % / 0.1 deg bounded noise)
+    arrivals = [json.loads(t) for t in truth if b'"arrival"' in t]
+    assert len(arrivals) == 3
+    last = arrivals[-1]
+    assert last["believed"][:2] == pytest.approx(list(targets[-1]), abs=1e-6)
+    assert (last["x"], last["y"]) != pytest.approx(targets[-1], abs=1e-9)
+    assert math.dist((last["x"], last["y"]), targets[-1]) < 0.02 * 0.03
+    # bearing error within the scenario's bound
+    for a in arrivals:
+        err = (a["bearing"]["measured"] - a["bearing"]["true"] + math.pi) % (2 * math.pi) - math.pi
+        assert abs(err) <= math.radians(10.0) + 1e-12
+
+    ack = gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+    hb = gcs.recv("HEARTBEAT", lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+    assert hb is not None and hb.system_status == M.MAV_STATE_STANDBY
+
+
+def test_unknown_command_is_unsupported_and_known_ones_ack(sitl_factory):
+    v, gcs, *_ = sitl_factory()
+    ack = gcs.command(31337)
+    assert ack is not None and ack.result == M.MAV_RESULT_UNSUPPORTED
+    ack = gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 99)
+    assert ack.result == M.MAV_RESULT_FAILED
+    assert gcs.recv("STATUSTEXT", lambda m: "No such mode" in m.text) is not None
+    ack = gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 10)  # AUTO without mission
+    assert ack.result == M.MAV_RESULT_FAILED
+    ack = gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+    ver = gcs.recv("AUTOPILOT_VERSION")
+    assert ver is not None and ver.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert ver.flight_sw_version >> 24 == 4
+    # SET_MESSAGE_INTERVAL: ATTITUDE off, then it stops arriving
+    ack = gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, -1)
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+    after_ack = gcs.mark()
+    assert gcs.recv("ATTITUDE", timeout=1.0, since=after_ack) is None
+    ack = gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, 50_000)
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+    assert gcs.recv("ATTITUDE", timeout=1.0) is not None
+    # legacy SET_MODE message switches mode too (no ack message exists for it)
+    gcs.send("set_mode", 1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD)
+    assert gcs.recv("HEARTBEAT", lambda m: m.custom_mode == HOLD) is not None
+
+
+def test_parameters_set_read_and_refuse(sitl_factory):
+    v, gcs, *_ = sitl_factory()
+    gcs.send("param_set", 1, 1, b"FS_TIMEOUT", 2.5, M.MAV_PARAM_TYPE_REAL32)
+    m = gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_TIMEOUT")
+    assert m.param_value == pytest.approx(2.5) and m.param_index == v.rover.params.index("FS_TIMEOUT")
+    gcs.send("param_request_read", 1, 1, b"", v.rover.params.index("FS_TIMEOUT"))
+    assert gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_TIMEOUT").param_value == pytest.approx(2.5)
+    # out of range: acknowledged with the unchanged value
+    gcs.send("param_set", 1, 1, b"FS_ACTION", 42.0, M.MAV_PARAM_TYPE_INT8)
+    m = gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_ACTION")
+    assert m.param_value == 2.0 and m.param_type == M.MAV_PARAM_TYPE_INT8
+    gcs.send("param_set", 1, 1, b"NO_SUCH_PARAM", 1.0, M.MAV_PARAM_TYPE_REAL32)
+    assert gcs.recv("STATUSTEXT", lambda m: "NO_SUCH_PARAM" in m.text) is not None
+
+
+def _no_motion(gcs: Gcs, v: SitlVehicle, reason: str) -> None:
+    assert gcs.recv("STATUSTEXT", lambda m: reason in m.text) is not None
+    s = v.state()
+    assert not s.moving and s.believed[:2] == (0.0, 0.0) and s.true[:2] == (0.0, 0.0) and s.legs_completed == 0
+
+
+def test_unsupported_type_mask_rejected_without_motion(sitl_factory):
+    v, gcs, *_ = sitl_factory()
+    guided_armed(gcs)
+    gcs.target(0.5, 0.5, mask=0b110111000111)  # velocity only
+    _no_motion(gcs, v, "type_mask")
+
+
+def test_nan_target_rejected_without_motion(sitl_factory):
+    v, gcs, *_ = sitl_factory()
+    guided_armed(gcs)
+    gcs.target(float("nan"), 0.5)
+    _no_motion(gcs, v, "not finite")
+
+
+def test_target_refused_when_disarmed(sitl_factory):
+    v, gcs, *_ = sitl_factory()
+    gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+    gcs.target(0.01, 0.0)
+    _no_motion(gcs, v, "disarmed")
+
+
+def test_gcs_failsafe_holds_within_timeout(sitl_factory):
+    v, gcs, *_ = sitl_factory(params=(("FS_GCS_ENABLE", 1), ("FS_TIMEOUT", 1.0)))
+    guided_armed(gcs)
+    assert gcs.recv("HEARTBEAT", lambda m: m.custom_mode == GUIDED) is not None
+    silent_since = gcs.pause_heartbeats()
+    hb = gcs.recv("HEARTBEAT", lambda m: m.custom_mode == HOLD, timeout=1.0 + 1.0 + 0.5)
+    assert hb is not None, "no HOLD after GCS silence"
+    assert time.monotonic() - silent_since <= 1.0 + 1.0
+    assert hb.system_status == M.MAV_STATE_CRITICAL
+    assert v.state().mode == HOLD
+    # heartbeat back: failsafe clears, mode stays HOLD (as Rover)
+    gcs.heartbeats.set()
+    assert gcs.recv("STATUSTEXT", lambda m: "Failsafe Cleared" in m.text) is not None
+    assert v.state().mode == HOLD and not v.state().failsafe
+
+
+def _drive(seed: int, sitl_factory) -> list[bytes]:
+    v, gcs, truth, bearings = sitl_factory(seed=seed)
+    guided_armed(gcs)
+    for k in range(5):
+        gcs.target(0.01 * (k + 1), 0.003 * k)
+        bearings.get(timeout=3)
+    v.stop()
+    return list(truth)
+
+
+def test_lockstep_is_deterministic_for_a_seed(sitl_factory):
+    a = _drive(11, sitl_factory)
+    b = _drive(11, sitl_factory)
+    c = _drive(12, sitl_factory)
+    assert len(a) == 6 and a == b
+    assert a != c
+    times = [json.loads(t)["time"] for t in a]
+    # simulated time only: strictly increasing, whole 20 ms ticks, about 0.1 s per 1 cm step
+    assert all(t1 > t0 for t0, t1 in zip(times, times[1:]))
+    assert all(abs(t / 0.02 - round(t / 0.02)) < 1e-9 for t in times)
+    assert times[-1] == pytest.approx(0.58)
+
+
+# --- the core without sockets -----------------------------------------------------------
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.msgs = []
+
+    def send(self, msg) -> None:
+        self.msgs.append(msg)
+
+    def of(self, mtype):
+        return [m for m in self.msgs if m.get_type() == mtype]
+
+
+def _gcs_msg(builder: str, *args):
+    mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    msg = getattr(mav, builder + "_encode")(*args)
+    # through the real codec: pack, parse back
+    buf = msg.pack(mav)
+    return M.MAVLink(None).decode(bytearray(buf))
+
+
+def test_core_body_frame_stationary_bearings_and_offsets():
+    rover = Rover(PRESETS["paper-2016-body"], seed=3, params={"SIM_BRG_RATE": 10.0})
+    rec = Recorder()
+    rover.transports.append(rec)
+    readings = []
+    rover.bearing_sinks.append(readings.append)
+    rover.start(0.0)
+    rover.handle(_gcs_msg("command_long", 1, 1, 176, 0, 1, GUIDED, 0, 0, 0, 0, 0), 0.0)
+    rover.handle(_gcs_msg("command_long", 1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0), 0.0)
+    # body offset: 1 cm forward when heading is 0 -> north
+    rover.handle(_gcs_msg("set_position_target_local_ned", 0, 1, 1, M.MAV_FRAME_BODY_OFFSET_NED, 3576,
+                          0.0, 0.01, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0.0)
+    assert rover.busy
+    while rover.busy:
+        rover.advance(20_000, 0.0)
+    assert rover.belief == pytest.approx([0.0, 0.01], abs=1e-9)
+    assert rover.belief_heading == pytest.approx(math.pi / 2)
+    arrival = readings[-1]
+    assert arrival.frame == "body" and arrival.time == pytest.approx(0.1)
+    # body bearing of the source (0, 1) from about (0, 0.01) heading east: about 0
+    assert abs(arrival.true_azimuth) < math.radians(0.2)
+    # stationary: bearings at SIM_BRG_RATE on the wall clock
+    n = len(readings)
+    for wall in (0.05, 0.2, 0.31, 0.42):
+        rover.service(wall)
+    assert len(readings) >= n + 2
+    assert {r.seq for r in readings} == set(range(len(readings)))
+
+
+def test_core_rejects_bad_construction_and_params():
+    with pytest.raises(InputError):
+        Rover(PAPER, vehicle=0)
+    with pytest.raises(ConfigError):
+        Rover(PAPER, params={"FS_ACTION": 9})
+    rover = Rover(PAPER)
+    with pytest.raises(InputError):
+        rover.params.set("FS_TIMEOUT", float("nan"))
+    assert rover.params["FS_TIMEOUT"] == 1.5
+    with pytest.raises(InputError):
+        rover.advance(-1, 0.0)
+
+
+def test_core_disarm_mid_leg_stops_and_rtl_returns_home():
+    rover = Rover(PAPER, seed=5)
+    rover.transports.append(Recorder())
+    rover.set_mode(GUIDED)
+    rover.arm(True)
+    rover.handle(_gcs_msg("set_position_target_local_ned", 0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3580,
+                          0.1, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0.0)
+    rover.advance(200_000, 0.0)  # 0.2 s of a 1 s leg
+    assert 0.0 < rover.belief[0] < 0.1
+    rover.arm(False)
+    assert not rover.busy and rover.legs_completed == 0
+    mid = rover.belief.copy()
+    rover.advance(1_000_000, 0.0)
+    assert np.array_equal(rover.belief, mid)
+    rover.arm(True)
+    assert rover.set_mode(11)  # RTL
+    while rover.busy:
+        rover.advance(20_000, 0.0)
+    assert rover.belief == pytest.approx([0.0, 0.0], abs=1e-12)
+
+
+def test_cli_sim_runs_and_answers(tmp_path):
+    from robustloc.cli import main
+
+    port = free_udp_port()
+    rc = []
+    t = threading.Thread(target=lambda: rc.append(main(["sim", "--no-zenoh", "--udp", f"udpin:127.0.0.1:{port}",
+                                                        "--duration", "1.5", "--seed", "3",
+                                                        "--param", "FS_TIMEOUT=3"])))
+    t.start()
+    gcs = Gcs(f"udpout:127.0.0.1:{port}")
+    try:
+        assert gcs.recv("HEARTBEAT", lambda m: m.get_srcSystem() == 1, timeout=5, since=0) is not None
+        gcs.send("param_request_read", 1, 1, b"FS_TIMEOUT", -1)
+        assert gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_TIMEOUT").param_value == 3.0
+    finally:
+        t.join(10)
+        gcs.close()
+    assert rc == [0]
+    assert main(["sim", "--no-zenoh"]) == 1  # no transport at all: one-line error, exit 1
+
+
+def test_realtime_clock_follows_the_wall(sitl_factory):
+    v, gcs, truth, bearings = sitl_factory(lockstep=False)
+    guided_armed(gcs)
+    t0 = time.monotonic()
+    first = gcs.recv("LOCAL_POSITION_NED")
+    gcs.target(0.05, 0.0)  # 0.5 s at the default 0.1 m/s
+    pos = gcs.recv("LOCAL_POSITION_NED", lambda m: abs(m.x - 0.05) < 1e-6, timeout=3)
+    elapsed = time.monotonic() - t0
+    assert pos is not None and elapsed >= 0.45
+    assert (pos.time_boot_ms - first.time_boot_ms) / 1000.0 == pytest.approx(elapsed, abs=0.25)
+    assert bearings.get(timeout=1).time == pytest.approx(pos.time_boot_ms / 1000.0)
+
+
+def test_tcp_transport_and_sink_failures_do_not_stop_the_rover():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    v = SitlVehicle(PAPER, SitlConfig(seed=1, udp=(f"tcpin:127.0.0.1:{port}",)))
+    good: queue.Queue = queue.Queue()
+
+    def broken(reading):
+        raise RuntimeError("subscriber went away")
+
+    v.add_bearing_sink(broken)
+    v.add_bearing_sink(good.put)
+    with v:
+        gcs = Gcs(f"tcp:127.0.0.1:{port}")
+        try:
+            assert gcs.recv(("HEARTBEAT", "ATTITUDE"), lambda m: m.get_srcSystem() == 1, timeout=5, since=0)
+            guided_armed(gcs)
+            gcs.target(0.0, 0.01)
+            assert good.get(timeout=3).seq == 0
+            assert gcs.recv("STATUSTEXT", lambda m: "Reached destination" in m.text) is not None
+            assert v.rover.sink_errors == 1 and v.state().legs_completed == 1
+        finally:
+            gcs.close()

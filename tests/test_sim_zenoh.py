@@ -1,0 +1,65 @@
+"""The SITL rover over real Zenoh: a gcs-side MavlinkLink drives it, bearings,
+camera frames and truth arrive on their keys (issue 5)."""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from robustloc.bridges import keys, vision
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.bridges.messages import Bearing
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.vehicle import GUIDED, POSITION_ONLY_MASK, SitlConfig, SitlVehicle
+
+
+def _command(link, command, *params):
+    p = list(params) + [0.0] * (7 - len(params))
+    link.send(link.mav.command_long_encode(1, 1, command, 0, *p))
+    return link.recv_match("COMMAND_ACK", timeout=3, condition=lambda m: m.command == command)
+
+
+def test_gcs_link_drives_rover_and_bearing_arrives(zenoh_pair):
+    rover_session, gcs_session = zenoh_pair.a, zenoh_pair.b
+    bearings: queue.Queue = queue.Queue()
+    frames: queue.Queue = queue.Queue()
+    truth: queue.Queue = queue.Queue()
+    subs = [gcs_session.declare_subscriber(keys.bearing("robustloc", 1), lambda s: bearings.put(bytes(s.payload.to_bytes()))),
+            gcs_session.declare_subscriber(keys.camera("robustloc", 1), lambda s: frames.put(bytes(s.payload.to_bytes()))),
+            gcs_session.declare_subscriber(keys.sim_truth("robustloc"), lambda s: truth.put(bytes(s.payload.to_bytes())))]
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(seed=4, camera=True), session=rover_session)
+    with sitl, MavlinkLink(gcs_session, 1, side="gcs", source_system=255, source_component=190) as link:
+        link.send(link.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+        hb = link.recv_match("HEARTBEAT", timeout=5)
+        assert hb is not None and hb.type == M.MAV_TYPE_GROUND_ROVER
+        assert _command(link, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED).result == \
+            M.MAV_RESULT_ACCEPTED
+        assert _command(link, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+        link.send(link.mav.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
+                                                                0.01, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+        pos = link.recv_match("LOCAL_POSITION_NED", timeout=5, condition=lambda m: abs(m.x - 0.01) < 1e-6)
+        assert pos is not None
+        b = Bearing.from_bytes(bearings.get(timeout=5))
+        assert b.vehicle == 1 and b.frame == "world" and b.sensor == "goniometer"
+        assert b.time == pytest.approx(pos.time_boot_ms / 1000.0)
+        assert b.sigma == pytest.approx(math.radians(10.0) / math.sqrt(3.0))
+        # the source (0, 1) is east of the robot: azimuth near +90 deg, within the 10 deg bound
+        assert abs(b.azimuth - math.pi / 2) < math.radians(10.0) + math.radians(1.0)
+
+        image, meta = vision.decode_frame(frames.get(timeout=5))
+        assert meta.vehicle == 1 and meta.time == pytest.approx(b.time)
+        det = vision.detect_source(image, meta.camera)
+        assert det.ok and abs(det.azimuth - math.pi / 2) < math.radians(12.0)
+
+        records = []
+        while len(records) < 1 or records[-1]["event"] != "arrival":
+            records.append(json.loads(truth.get(timeout=5)))
+        arrival = records[-1]
+        assert arrival["believed"][0] == pytest.approx(0.01, abs=1e-6)
+        assert arrival["bearing"]["measured"] == pytest.approx(b.azimuth)
+    for s in subs:
+        s.undeclare()
