@@ -1,0 +1,286 @@
+"""service/: end to end over real Zenoh sessions and MAVLink, SQLite journal on disk."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import free_port, open_zenoh_pair, wait_until
+from robustloc.bridges import keys
+from robustloc.bridges.messages import Bearing, Estimate, Plan
+from robustloc.errors import ConfigError
+from robustloc.service.config import ServiceConfig, load_config
+from robustloc.service.core import replay_events
+from robustloc.service.daemon import Service
+from robustloc.service.journal import Journal
+from robustloc.sim.scenarios import load_scenario
+from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+
+PAPER = load_scenario("paper-2016")
+
+
+class Mission:
+    """Service on session a, SITL rover(s) on session b, topics recorded."""
+
+    def __init__(self, tmp_path: Path, steps: int, vehicles=(1,), seed=3, criterion="posterior-d", pair=None,
+                 **cfg):
+        self.pair = pair or open_zenoh_pair()
+        self.config = ServiceConfig(vehicles=tuple(vehicles), max_steps=steps, criterion=criterion,
+                                    journal=str(tmp_path / "journal.db"), **cfg)
+        self.plans: list[Plan] = []
+        self.estimates: list[Estimate] = []
+        self.truth: list[dict] = []
+        self.seed = seed
+        self.vehicles = vehicles
+        self._subs = [
+            self.pair.a.declare_subscriber(keys.plan("robustloc"), lambda s: self.plans.append(
+                Plan.from_bytes(s.payload.to_bytes()))),
+            self.pair.a.declare_subscriber(keys.estimate("robustloc"), lambda s: self.estimates.append(
+                Estimate.from_bytes(s.payload.to_bytes()))),
+            self.pair.b.declare_subscriber(keys.sim_truth("robustloc"), lambda s: self.truth.append(
+                json.loads(s.payload.to_bytes()))),
+        ]
+        self.sims = []
+        for i, v in enumerate(vehicles):
+            sc = PAPER if i == 0 else PAPER.with_(start=(0.3 * i, -0.2 * i))
+            self.sims.append(SitlVehicle(sc, SitlConfig(vehicle=v, seed=seed + i, lockstep=True), session=self.pair.b))
+
+    def start_sims(self):
+        for s in self.sims:
+            s.start()
+
+    def stop_sims(self):
+        for s in self.sims:
+            s.stop()
+
+    def close(self):
+        for s in self._subs:
+            s.undeclare()
+        self.pair.b.close()
+        self.pair.a.close()
+
+
+def crlb_sqrt_trace(truth: list[dict], sigma: float) -> float:
+    src = PAPER.source_array
+    arrivals = [r for r in truth if "bearing" in r]   # the rover took a bearing there
+    pts = np.array([[r["x"], r["y"]] for r in arrivals]) if arrivals else np.zeros((0, 2))
+    d = src - pts
+    rho2 = np.sum(d * d, axis=1)
+    g = np.stack([-d[:, 1], d[:, 0]], axis=1) / rho2[:, None]
+    info = g.T @ g / sigma**2
+    return math.sqrt(np.trace(np.linalg.inv(info)))
+
+
+def test_thirty_step_mission_converges_journals_every_bearing_and_plan(tmp_path):
+    m = Mission(tmp_path, steps=30)
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            m.start_sims()
+            assert svc.wait(timeout=60), "mission did not complete"
+            assert wait_until(lambda: len(m.estimates) >= 30, 5)
+            state = svc.core.state()
+        m.stop_sims()
+    finally:
+        m.close()
+    assert state["mission"]["state"] == "completed"
+    assert state["mission"]["steps"] == {1: 30}
+    # every bearing the rover took is in the journal, once
+    with Journal(tmp_path / "journal.db") as j:
+        bearings = [e.payload for e in j.events(("bearing",))]
+        plans = [e.payload for e in j.events(("plan",))]
+    assert len(bearings) == 30
+    assert len({(b["time"], b["azimuth"]) for b in bearings}) == 30
+    # the plan topic carried every heading the journal decided
+    assert [round(p.heading, 12) for p in m.plans] == [round(p["heading"], 12) for p in plans]
+    assert len(plans) == 30
+    # converged: within 5 sqrt(tr CRLB) of the truth (CRLB of the path actually driven,
+    # sigma = 10 deg / sqrt(3)); the first-order bound of an efficient estimator is 1x,
+    # 5x leaves room for the bias of a 30-bearing, 0.3 m baseline problem
+    final = m.estimates[-1]
+    assert final.observable
+    err = math.dist(final.source, PAPER.source)
+    bound = crlb_sqrt_trace(m.truth, PAPER.bearing_std)
+    assert err < 5 * bound, (err, bound)
+    assert err < 0.5
+
+
+def test_restart_from_journal_continues_without_losing_a_measurement(tmp_path):
+    pair = open_zenoh_pair()
+    m = Mission(tmp_path, steps=20, pair=pair)
+    try:
+        with Service(m.config, session=pair.a) as svc:
+            m.start_sims()
+            assert wait_until(lambda: svc.core.state()["mission"]["steps"][1] >= 8, 30)
+        # service stopped mid-mission (the rover keeps its state); start a new one on the same journal
+        with Journal(tmp_path / "journal.db") as j:
+            before = [e.payload for e in j.events(("bearing",))]
+        assert 8 <= len(before) < 20
+        with Service(m.config, session=pair.a) as svc2:
+            restored = svc2.core.state()
+            assert restored["estimate"]["bearings"] == len(before)
+            assert svc2.wait(timeout=60)
+            state = svc2.core.state()
+        m.stop_sims()
+    finally:
+        m.close()
+    assert state["mission"]["state"] == "completed"
+    with Journal(tmp_path / "journal.db") as j:
+        after = [e.payload for e in j.events(("bearing",))]
+        events = list(j.events())
+    # nothing accepted before the restart was lost, nothing duplicated
+    assert after[:len(before)] == before
+    assert len({(b["time"], b["azimuth"]) for b in after}) == len(after)
+    assert sum(1 for b in after if b["completes_step"]) == 20
+    # an offline replay of the journal reproduces the live final estimate
+    _est, snaps = replay_events(events, ServiceConfig(journal=str(tmp_path / "x.db")))
+    assert np.allclose(snaps[-1].source, state["estimate"]["source"], rtol=0, atol=1e-12)
+
+
+def _query(session: zenoh.Session, key: str, payload: dict | None = None) -> dict:
+    kwargs = {} if payload is None else {"payload": json.dumps(payload).encode()}
+    replies = list(session.get(key, timeout=5.0, **kwargs))
+    assert replies, f"no reply on {key}"
+    return json.loads(replies[0].ok.payload.to_bytes())
+
+
+def test_runtime_criterion_switch_and_bad_config_rejected(tmp_path):
+    # guard off: its warm-up would otherwise (rightly) answer with identification-d early on
+    m = Mission(tmp_path, steps=25, criterion="identification-d", guard=False)
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            m.start_sims()
+            assert wait_until(lambda: len(m.plans) >= 12, 30)
+            # a bad value is refused with a clear error, the old value stays
+            bad = _query(m.pair.b, keys.service_queryable("robustloc", "config"), {"candidates": -3})
+            assert bad["ok"] is False and "candidates" in bad["error"]
+            bad2 = _query(m.pair.b, keys.service_queryable("robustloc", "config"), {"criterion": "posterior-zz"})
+            assert bad2["ok"] is False and "criterion" in bad2["error"]
+            cur = _query(m.pair.b, keys.service_queryable("robustloc", "config"))
+            assert cur["criterion"] == "identification-d" and cur["candidates"] == 360
+            ok = _query(m.pair.b, keys.service_queryable("robustloc", "config"), {"criterion": "uncertainty-d"})
+            assert ok["ok"] is True and ok["config"]["criterion"] == "uncertainty-d"
+            n_switch = len(m.plans)
+            assert svc.wait(timeout=60)
+            health = _query(m.pair.b, keys.service_queryable("robustloc", "health"))
+            state = _query(m.pair.b, keys.service_queryable("robustloc", "state"))
+        m.stop_sims()
+    finally:
+        m.close()
+    crits = [p.criterion for p in m.plans]
+    # every plan decided before the switch used the old criterion; from the next step on, the new one
+    assert all(c in ("identification-d", "fallback-heading", "fallback-perpendicular") for c in crits[:n_switch - 1])
+    assert set(crits[n_switch + 1:]) == {"uncertainty-d"}
+    assert health["status"] == "ok" and health["worker_alive"] is True
+    assert state["mission"]["state"] == "completed"
+    assert state["counters"]["rejected.config"] == 2
+    with Journal(tmp_path / "journal.db") as j:
+        changes = [e.payload for e in j.events(("config",)) if e.payload.get("reason") == "request"]
+    assert len(changes) == 1 and changes[0]["changes"] == {"criterion": "uncertainty-d"}
+
+
+def test_mission_pause_resume_and_bearing_rejections(tmp_path):
+    m = Mission(tmp_path, steps=12)
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            m.start_sims()
+            assert wait_until(lambda: len(m.plans) >= 3, 30)
+            paused = _query(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})
+            assert paused["mission"]["state"] == "paused"
+            time.sleep(0.3)  # let an in-flight step finish
+            n = len(m.plans)
+            # nothing is planned while paused (the rover reaches its target and waits)
+            assert not wait_until(lambda: len(m.plans) > n + 1, 1.0)
+            pub = m.pair.b.declare_publisher(keys.bearing("robustloc", 1))
+            pub.put(b"\xff\x00 not json")
+            pub.put(Bearing(vehicle=7, time=0.0, azimuth=0.1, frame="world", sigma=0.1).to_bytes())
+            pub.put(Bearing(vehicle=1, time=-100.0, azimuth=0.1, frame="world", sigma=0.1).to_bytes())
+            pub.put(Bearing(vehicle=1, time=1e6, azimuth=0.1, frame="world", sigma=0.1).to_bytes())
+            assert wait_until(lambda: svc.core.counters["rejected.bearing"] >= 4, 5)
+            reasons = " | ".join(r["reason"] for r in svc.core.rejections)
+            assert "undecodable" in reasons and "unknown vehicle 7" in reasons
+            assert "out of order" in reasons and "ahead of" in reasons
+            bad = _query(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "jump"})
+            assert bad["ok"] is False
+            resumed = _query(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume"})
+            assert resumed["mission"]["state"] == "running"
+            assert svc.wait(timeout=60)
+            with Journal(tmp_path / "journal.db") as j:
+                assert j.count("bearing") == 12   # the rejected ones never reached the journal
+        m.stop_sims()
+    finally:
+        m.close()
+
+
+def test_two_vehicles_share_one_graph(tmp_path):
+    m = Mission(tmp_path, steps=10, vehicles=(1, 2))
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            m.start_sims()
+            assert svc.wait(timeout=60)
+            state = svc.core.state()
+        m.stop_sims()
+    finally:
+        m.close()
+    assert state["mission"]["steps"] == {1: 10, 2: 10}
+    assert state["estimate"]["bearings"] == 20
+    assert {p.vehicle for p in m.plans} == {1, 2}
+    final = m.estimates[-1]
+    assert set(final.poses) == {1, 2}
+
+
+def test_config_file_errors_are_one_clear_line(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "missing.toml")
+    f = tmp_path / "bad.toml"
+    f.write_text('[service]\ncandidates = "many"\n')
+    with pytest.raises(ConfigError, match="candidates must be an integer"):
+        load_config(f)
+    f.write_text('[service]\ncandidates = 90\nfrobnicate = 1\n[zenoh]\nlisten = ["tcp/127.0.0.1:7447"]\n')
+    c = load_config(f)
+    assert c.candidates == 90 and c.zenoh_listen == ("tcp/127.0.0.1:7447",)
+    assert any("frobnicate" in w for w in c.warnings)
+    f.write_text("not toml [")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(f)
+    with pytest.raises(ConfigError, match="criterion"):
+        ServiceConfig(criterion="best-one")
+    with pytest.raises(ConfigError, match="journal directory"):
+        Journal(tmp_path / "no" / "such" / "dir" / "j.db")
+
+
+def test_serve_cli_sigterm_exits_zero_and_replay_prints(tmp_path):
+    port = free_port()
+    journal = tmp_path / "j.db"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "robustloc.cli", "serve", "--journal", str(journal),
+                             "--zenoh-listen", f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()
+        assert "robustloc serve" in line
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "stopped cleanly" in out
+    with Journal(journal) as j:
+        assert j.count("config") == 1 and j.count("mission") == 1
+    # bad config: one line, exit 1, nothing written
+    bad = subprocess.run([sys.executable, "-m", "robustloc.cli", "serve", "--candidates", "-1", "--journal",
+                          str(tmp_path / "never.db")], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1
+    assert len(bad.stderr.strip().splitlines()) == 1 and "candidates" in bad.stderr
+    assert not (tmp_path / "never.db").exists()
