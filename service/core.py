@@ -73,7 +73,7 @@ def estimator_config(config: ServiceConfig) -> EstimatorConfig:
 
 
 def apply_event(est, ev: JournalEvent | tuple[str, dict]):
-    """Apply one journaled event to an estimator; returns the snapshot after a bearing.
+    """Apply one journaled event to an estimator; returns the snapshot of an ``update``.
 
     The live service and ``replay`` both go through here, so they make the same calls in
     the same order. An event the estimator refuses raises InputError in both.
@@ -86,6 +86,7 @@ def apply_event(est, ev: JournalEvent | tuple[str, dict]):
     elif kind == "bearing":
         est.add_bearing(int(p["vehicle"]), float(p["azimuth"]), frame=p["frame"], sigma=float(p["sigma"]),
                         pose_index=int(p["pose_index"]))
+    elif kind == "update":
         return est.update()
     return None
 
@@ -179,6 +180,7 @@ class ServiceCore:
         self.timings: dict[str, float] = {}
         self.last_update_wall: float | None = None
         self.started_wall = clock()
+        self._staged: list[tuple[str, int | None, dict]] = []
         self._restore()
         if self.mission == "idle" and config.autostart:
             self._set_mission("running", "autostart")
@@ -214,6 +216,8 @@ class ServiceCore:
             except InputError as exc:
                 log.warning("journal event %d refused on restore: %s", ev.seq, exc)
                 continue
+            if snap is not None:
+                self.snapshot = snap
             if vs is None:
                 continue
             if ev.kind == "vehicle":
@@ -228,8 +232,6 @@ class ServiceCore:
                 if p.get("completes_step"):
                     vs.steps += 1
                     vs.phase, vs.target = "idle", None
-            if snap is not None:
-                self.snapshot = snap
         for vs in self.vehicles.values():
             if self.config.max_steps and vs.steps >= self.config.max_steps:
                 vs.phase = "done"
@@ -292,7 +294,7 @@ class ServiceCore:
             vs.held.append((now, b))
             self.counters["bearing.held"] += 1
             return
-        self._process_bearing(vs, b, now)
+        self._stage(vs, b)
 
     def _release_held(self, vs: VehicleState, now: float, force: bool = False) -> None:
         if not vs.held:
@@ -300,12 +302,15 @@ class ServiceCore:
         keep = []
         for wall, b in sorted(vs.held, key=lambda wb: wb[1].time):
             if b.time <= vs.telemetry_time + 1e-9 or force or now - wall > HOLD_TIMEOUT:
-                self._process_bearing(vs, b, now)
+                self._stage(vs, b)
             else:
                 keep.append((wall, b))
         vs.held = keep
 
-    def _process_bearing(self, vs: VehicleState, b: Bearing, now: float) -> None:
+    def _stage(self, vs: VehicleState, b: Bearing) -> None:
+        """Accept a checked bearing: associate it with a pose and stage its journal events
+        (odometry step if the vehicle moved, then the bearing); :meth:`flush` makes them
+        durable in one transaction and only then applies them."""
         v = vs.vehicle
         if b.time < vs.pose_times[-1] - 1e-9:
             # late but within the window: the pose at its time
@@ -315,42 +320,63 @@ class ServiceCore:
             last = vs.pose_belief[-1]
             d = (belief[0] - last[0], belief[1] - last[1])
             if math.hypot(*d) > 1e-6 * max(self._step(), 1e-9):
-                heading = math.atan2(d[1], d[0])
-                ev = {"vehicle": v, "displacement": list(d), "heading": heading, "time": b.time,
+                ev = {"vehicle": v, "displacement": list(d), "heading": math.atan2(d[1], d[0]), "time": b.time,
                       "belief": list(belief)}
-                self.journal.append("odometry", ev, vehicle=v)
-                apply_event(self.est, ("odometry", ev))
+                self._staged.append(("odometry", v, ev))
                 vs.pose_times.append(b.time)
                 vs.pose_belief.append(tuple(belief))
-                self.counters["odometry.accepted"] += 1
             k = len(vs.pose_times) - 1
         completes = (vs.phase == "awaiting-bearing" and vs.arrival_time is not None
                      and b.time >= vs.arrival_time - 1e-6)
+        if completes:
+            vs.phase = "completing"
         ev = {"vehicle": v, "pose_index": k, "azimuth": b.azimuth, "azimuth_raw": b.azimuth, "frame": b.frame,
               "sigma": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
-        seq = self.journal.append("bearing", ev, vehicle=v)
+        self._staged.append(("bearing", v, ev))
         vs.accepted.add((b.time, b.azimuth))
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
-        t0 = time.perf_counter()
-        try:
-            snap = apply_event(self.est, ("bearing", ev))
-        except InputError as exc:  # journaled and refused the same way on replay
-            self.reject("bearing", f"estimator refused journal #{seq}: {exc}")
+
+    def flush(self, now: float) -> None:
+        """Journal every staged event and an ``update`` marker in one durable transaction,
+        apply them to the estimator, run one update, then finish steps and plan."""
+        if not self._staged:
             return
+        staged, self._staged = self._staged, []
+        n_bearings = sum(1 for kind, _v, _e in staged if kind == "bearing")
+        batch = staged + [("update", None, {"bearings": n_bearings})]
+        seqs = self.journal.append_many(batch)
+        t0 = time.perf_counter()
+        snap = None
+        completed: list[VehicleState] = []
+        for (kind, v, ev), seq in zip(batch, seqs):
+            try:
+                out = apply_event(self.est, (kind, ev))
+            except InputError as exc:  # journaled, and refused the same way on replay
+                self.reject(kind, f"estimator refused journal #{seq}: {exc}", publish=False)
+                continue
+            if out is not None:
+                snap = out
+            if kind == "odometry":
+                self.counters["odometry.accepted"] += 1
+            elif kind == "bearing":
+                self.counters["bearing.accepted"] += 1
+                if ev["completes_step"]:
+                    completed.append(self.vehicles[v])
         self.timings["update_ms"] = 1e3 * (time.perf_counter() - t0)
-        self.counters["bearing.accepted"] += 1
+        self.counters["updates"] += 1
         self.snapshot = snap
         self.last_update_wall = now
-        if snap.failure:
+        if snap is not None and snap.failure:
             self.counters["estimator.failures"] += 1
-            self.reject("estimator", snap.failure)
-        if completes:
+            self.reject("estimator", snap.failure, publish=False)
+        for vs in completed:
             vs.steps += 1
             vs.phase, vs.target, vs.arrival_time = "idle", None, None
             self._check_budgets(vs)
         self.publish_estimate()
-        if vs.phase == "idle" and self.mission == "running" and vs.link == "ready":
-            self._plan_and_send(vs, now)
+        for vs in self.vehicles.values():
+            if vs.phase == "idle" and self.mission == "running" and vs.link == "ready":
+                self._plan_and_send(vs, now)
 
     def handle_mavlink(self, vehicle: int, msg: Any, now: float) -> None:
         vs = self.vehicles.get(vehicle)
@@ -568,6 +594,7 @@ class ServiceCore:
                 self._plan_and_send(vs, now)
             elif vs.phase == "idle":
                 self._plan_and_send(vs, now)
+        self.flush(now)
 
     # -- requests ------------------------------------------------------------------------
     def change_config(self, changes: Any) -> dict[str, Any]:

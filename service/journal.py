@@ -6,8 +6,9 @@ point loses nothing that was accepted. On start the service replays the journal 
 rebuild the graph (:func:`robustloc.service.core.replay_events`).
 
 Table ``events(seq INTEGER PRIMARY KEY, kind TEXT, vehicle INTEGER, payload TEXT (JSON),
-wall REAL)``; kinds: ``config``, ``vehicle``, ``odometry``, ``bearing``, ``plan``,
-``mission``.
+wall REAL)``; kinds: ``config``, ``vehicle``, ``odometry``, ``bearing``, ``update`` (the estimator
+ran one update over the events since the previous one), ``plan``, ``mission``.
+Bursts are group-committed (:meth:`Journal.append_many`: one transaction, one fsync).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from typing import Any
 
 from robustloc.errors import ConfigError
 
-KINDS = ("config", "vehicle", "odometry", "bearing", "plan", "mission")
+KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission")
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS events (
     seq     INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -74,6 +75,29 @@ class Journal:
                                    (kind, vehicle, text, time.time()))
             self.appended += 1
             return int(cur.lastrowid)
+
+    def append_many(self, items: list[tuple[str, int | None, dict[str, Any]]]) -> list[int]:
+        """Write ``(kind, vehicle, payload)`` events in one durable transaction; their seqs."""
+        rows = []
+        for kind, vehicle, payload in items:
+            if kind not in KINDS:
+                raise ValueError(f"unknown journal kind {kind!r}")
+            rows.append((kind, vehicle, json.dumps(payload, sort_keys=True, allow_nan=False, separators=(",", ":"))))
+        now = time.time()
+        seqs = []
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                for kind, vehicle, text in rows:
+                    cur = self._db.execute("INSERT INTO events(kind, vehicle, payload, wall) VALUES (?, ?, ?, ?)",
+                                           (kind, vehicle, text, now))
+                    seqs.append(int(cur.lastrowid))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self.appended += len(rows)
+        return seqs
 
     def events(self, kinds: tuple[str, ...] | None = None) -> Iterator[JournalEvent]:
         """Every event in sequence order (optionally only ``kinds``)."""
