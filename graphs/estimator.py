@@ -48,6 +48,9 @@ from robustloc.graphs.models import MotionNoise, check_angle, check_point, wrap_
 log = logging.getLogger(__name__)
 
 SOURCE_KEY = gtsam.symbol("s", 0)
+#: archived bearings enter as one-row unary source factors; every ARCHIVE_CHUNK of them are
+#: merged into the one 2-row linear archive factor (see GraphEstimator._linear_chunk)
+ARCHIVE_CHUNK = 16
 _VEHICLE_SHIFT = 32
 
 
@@ -95,7 +98,7 @@ class EstimatorConfig:
     heading_std: float | None = None
     start_position_std: float = 1e-6
     start_heading_std: float = math.radians(1.0)
-    lag: int = 50
+    lag: int = 10
     entry_rel_range_std: float = 0.5
     min_spread: float = math.radians(2.0)
     relinearize_threshold: float = 1e-3
@@ -352,10 +355,10 @@ class GraphEstimator(_EstimatorBase):
         self._entered = False
         self._pose_tick: dict[int, float] = {}            # keys in the window -> insertion tick
         self._window: dict[int, list[tuple[BearingRecord, int]]] = {}  # pose key -> (rec, factor index)
-        self._archive_u: list[np.ndarray] = []
-        self._archive_m: list[float] = []
-        self._archive_sigma: list[float] = []
-        self._archive_index: int | None = None
+        self._archive_new: list[tuple[np.ndarray, float, float]] = []   # (u, m, sigma) to add
+        self._singles: list[tuple[np.ndarray, float, float, int]] = []  # committed, with factor index
+        # merged archive: (data [(u, m, sigma)], s0 (2,), factor index), one linear factor
+        self._chunk: tuple[list, np.ndarray, int] | None = None
         self._source: np.ndarray | None = None
         self._source_cov: np.ndarray | None = None
         self.last_failure = ""
@@ -396,11 +399,18 @@ class GraphEstimator(_EstimatorBase):
             self._pending_bearings.append(rec)
             return
         key = pose_key(rec.vehicle, rec.pose_index)
-        if key in self._pose_tick or self._values.exists(key):
+        if self._stays_in_window(key, self._tick + 1.0):
             self._pending.append((self._bearing_factor(rec), ("bearing", rec)))
         else:  # its pose already left the window: straight into the archive
             self._archive_record(rec, None)
-            self._pending.append((None, ("archive",)))
+
+    def _stays_in_window(self, key: int, tick: float) -> bool:
+        """True when pose ``key`` is still in the window after the update at ``tick`` (a
+        bearing on a pose about to leave goes straight to the archive instead)."""
+        if self._values.exists(key):
+            return True
+        t = self._pose_tick.get(key)
+        return t is not None and t > tick - self.config.lag + 1.0
 
     # -- archive -------------------------------------------------------------------------
     def _archive_record(self, rec: BearingRecord, pose_cov: np.ndarray | None) -> None:
@@ -415,26 +425,66 @@ class GraphEstimator(_EstimatorBase):
             c, s = math.cos(pose[2]), math.sin(pose[2])
             r = np.array([[c, -s], [s, c]])
             var += float(g @ (r @ pose_cov[:2, :2] @ r.T) @ g)
-        self._archive_u.append(np.asarray(pose[:2], dtype=float).copy())
-        self._archive_m.append(float(m))
-        self._archive_sigma.append(math.sqrt(var))
+        self._archive_new.append((np.asarray(pose[:2], dtype=float).copy(), float(m), math.sqrt(var)))
 
-    def _archive_factor(self) -> gtsam.CustomFactor:
-        u = np.array(self._archive_u)
-        m = np.array(self._archive_m)
-        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(self._archive_sigma))
+    @staticmethod
+    def _archive_factor(data: list, summarised: bool) -> gtsam.CustomFactor:
+        """A unary factor on the source over archived bearings ``data = [(u, m, sigma), ...]``.
+
+        One bearing (``summarised=False``): its exact 1-row azimuth residual. A merged chunk
+        (``summarised=True``): the C-row whitened residual ``r`` and Jacobian ``J`` reduced
+        by a thin QR ``J = Q R`` to the 2-row factor ``(Q^T r, R)``, which gives the same
+        Gauss-Newton normal equations (``R^T R = J^T J``, ``R^T Q^T r = J^T r``) at every
+        linearisation point, so iSAM2 eliminates 2 rows per chunk instead of C.
+        Error-only calls (IncrementalFixedLagSmoother reports the whole graph's error
+        every update; Gauss-Newton never uses it) return the value of the last
+        linearisation instead of redoing the work. Dogleg's trust-region ratio would see
+        both shortcuts, hence Gauss-Newton by default.
+        """
+        u = np.array([d[0] for d in data])
+        m = np.array([d[1] for d in data])
+        sig = np.array([d[2] for d in data])
+        noise = gtsam.noiseModel.Unit.Create(2) if summarised else gtsam.noiseModel.Diagonal.Sigmas(sig)
+        last = [None]
 
         def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
-            src = values.atPoint2(SOURCE_KEY)
-            d = src - u
+            if jacobians is None and last[0] is not None:
+                return last[0]
+            d = values.atPoint2(SOURCE_KEY) - u
             e = np.arctan2(d[:, 1], d[:, 0]) - m
             e = e - 2.0 * np.pi * np.floor((e + np.pi) / (2.0 * np.pi))
+            jac = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.sum(d * d, axis=1)[:, None]
+            if summarised:
+                q, r = np.linalg.qr(jac / sig[:, None])
+                jac, e = r, q.T @ (e / sig)
             if jacobians is not None:
-                rho2 = np.sum(d * d, axis=1)
-                jacobians[0] = np.stack([-d[:, 1], d[:, 0]], axis=1) / rho2[:, None]
+                jacobians[0] = jac
+            last[0] = e
             return e
 
         return gtsam.CustomFactor(noise, [SOURCE_KEY], error)
+
+    @staticmethod
+    def _linear_chunk(data: list, s0: np.ndarray) -> gtsam.LinearContainerFactor:
+        """All merged archived bearings ``data`` linearised at the source value ``s0``: the
+        thin QR of the whitened K-row Jacobian ``J = Q R`` gives the 2-row Gaussian
+        ``|R d + Q^T r|^2`` with the same normal equations; as a ``LinearContainerFactor``
+        GTSAM carries it in C++ at no per-update cost, whatever K. It is rebuilt (O(K)
+        numpy) at the current estimate when singles are merged in (every ARCHIVE_CHUNK
+        archived bearings) and whenever the source has moved more than the
+        relinearisation threshold from ``s0``, so it is never stale by more than that."""
+        u = np.array([d[0] for d in data])
+        m = np.array([d[1] for d in data])
+        sig = np.array([d[2] for d in data])
+        d = s0 - u
+        e = np.arctan2(d[:, 1], d[:, 0]) - m
+        e = (e - 2.0 * np.pi * np.floor((e + np.pi) / (2.0 * np.pi))) / sig
+        jac = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.sum(d * d, axis=1)[:, None] / sig[:, None]
+        q, r = np.linalg.qr(jac)
+        jf = gtsam.JacobianFactor(SOURCE_KEY, r, -(q.T @ e), gtsam.noiseModel.Unit.Create(2))
+        lin = gtsam.Values()
+        lin.insert(SOURCE_KEY, np.asarray(s0, dtype=float))
+        return gtsam.LinearContainerFactor(jf, lin)
 
     def _archive_leaving(self, removals: list[int]) -> bool:
         """Move bearings of poses about to leave the window into the archive."""
@@ -484,7 +534,6 @@ class GraphEstimator(_EstimatorBase):
         removals: list[int] = []
         stamps: dict[int, float] = {k: self._tick for k in self._values.keys()}
         values = gtsam.Values(self._values)
-        archive_changed = any(tag[0] == "archive" for _f, tag in self._pending)
         for f, tag in self._pending:
             if f is not None:
                 graph.add(f)
@@ -499,20 +548,39 @@ class GraphEstimator(_EstimatorBase):
                 tags.append(("source-prior",))
             for rec in self._pending_bearings:
                 key = pose_key(rec.vehicle, rec.pose_index)
-                if key in self._pose_tick or self._values.exists(key):
+                if self._stays_in_window(key, self._tick):
                     graph.add(self._bearing_factor(rec))
                     tags.append(("bearing", rec))
                 else:
                     self._archive_record(rec, None)
-                    archive_changed = True
         if self._entered or entering:
             stamps[SOURCE_KEY] = self._tick
-            archive_changed |= self._archive_leaving(removals)
-            if archive_changed and self._archive_u:
-                if self._archive_index is not None:
-                    removals.append(self._archive_index)
-                graph.add(self._archive_factor())
-                tags.append(("archive",))
+            self._archive_leaving(removals)
+        else:  # no bearing factors yet: poses leaving the window just leave the bookkeeping
+            horizon = self._tick - self.config.lag + 1.0
+            for k in [k for k, t in self._pose_tick.items() if t <= horizon]:
+                del self._pose_tick[k]
+        merged = 0
+        if self._entered or entering:
+            # every ARCHIVE_CHUNK singles become one linear chunk at the current estimate,
+            # and chunks whose linearisation point is stale are rebuilt (one removal each
+            # time, so the source's Python factors are relinearised rarely, not every update)
+            s_now = self._source if self._source is not None else np.asarray(initial, dtype=float)
+            merging = len(self._singles) >= ARCHIVE_CHUNK
+            stale = self._chunk is not None and np.hypot(*(self._chunk[1] - s_now)) > self.config.relinearize_threshold
+            if merging or stale:
+                data = self._chunk[0] if self._chunk is not None else []
+                if merging:
+                    merged = len(self._singles)
+                    removals.extend(sg[3] for sg in self._singles)
+                    data = data + [sg[:3] for sg in self._singles]
+                if self._chunk is not None:
+                    removals.append(self._chunk[2])
+                graph.add(self._linear_chunk(data, s_now))
+                tags.append(("chunk", data, s_now.copy()))
+            for data in self._archive_new:
+                graph.add(self._archive_factor([data], summarised=False))
+                tags.append(("single", data))
         try:
             self._smoother.update(graph, values, stamps, removals)
             result = self._smoother.getISAM2Result()
@@ -524,14 +592,21 @@ class GraphEstimator(_EstimatorBase):
             first = msg.strip().splitlines()[0] if msg.strip() else type(exc).__name__
             raise EstimationError(f"GTSAM: {first}" + (f" (near {var})" if var else ""), variable=var) from exc
         # bookkeeping only after GTSAM accepted the update
+        new_singles: list = []
         for k in self._values.keys():
             self._pose_tick[k] = self._tick
         for tag, idx in zip(tags, indices):
             if tag[0] == "bearing":
                 rec = tag[1]
                 self._window.setdefault(pose_key(rec.vehicle, rec.pose_index), []).append((rec, idx))
-            elif tag[0] == "archive":
-                self._archive_index = idx
+            elif tag[0] == "single":
+                new_singles.append((*tag[1], idx))
+            elif tag[0] == "chunk":
+                self._chunk = (tag[1], tag[2], idx)
+        if merged:
+            self._singles = self._singles[merged:]
+        self._singles.extend(new_singles)
+        self._archive_new = []
         self._pending, self._values = [], gtsam.Values()
         if entering:
             self._entered = True
@@ -554,8 +629,7 @@ class GraphEstimator(_EstimatorBase):
         self._smoother = self._new_smoother()
         self._pending, self._values = [], gtsam.Values()
         self._window, self._pose_tick = {}, {}
-        self._archive_u, self._archive_m, self._archive_sigma = [], [], []
-        self._archive_index = None
+        self._archive_new, self._singles, self._chunk = [], [], None
         self._entered = False
         self._source = self._source_cov = None
         self._pending_bearings = list(self.bearings)
@@ -610,7 +684,7 @@ class GraphEstimator(_EstimatorBase):
 
     @property
     def archived_bearings(self) -> int:
-        return len(self._archive_m)
+        return (len(self._chunk[0]) if self._chunk is not None else 0) + len(self._singles)
 
     def joint_covariance(self, vehicle: int) -> np.ndarray | None:
         """(4, 4) joint covariance of (u_K, s) in the world frame, from iSAM2.

@@ -49,7 +49,7 @@ class ServiceConfig:
     guard: bool = True                      # TrapGuard on uncertainty/posterior criteria
     step: float = 0.0                       # m per step; 0 = the scenario's step
     estimator: str = "graph"                # "graph" (iSAM2) or "implicit" (pseudo-linear)
-    lag: int = 50                           # fixed-lag window of the graph, updates
+    lag: int = 10                           # fixed-lag window of the graph, updates
     max_steps: int = 120                    # per vehicle; 0 = no step budget
     covariance_budget: float = 0.0          # m; stop when sqrt(lambda_max(Sigma_s)) <= this; 0 = off
     arrival_tolerance: float = 0.0          # m; 0 = 10 % of the step

@@ -80,12 +80,17 @@ def test_collinear_path_along_line_of_sight_never_crashes():
     assert est.failures == 0 or est.last_failure
 
 
-def test_lag_window_matches_full_smoothing():
-    short, _ = drive(E.GraphEstimator(E.EstimatorConfig(lag=30)), 150, seed=7)
-    full, _ = drive(E.GraphEstimator(E.EstimatorConfig(lag=10_000)), 150, seed=7)
+@pytest.mark.parametrize("seed", [2, 7])
+@pytest.mark.parametrize("lag", [5, 30])
+def test_lag_window_matches_full_smoothing(lag, seed):
+    # archiving bearings before their pose leaves the window keeps them exact: a short
+    # window matches a full smoother (seed 2 enters the source exactly at step 10)
+    short, _ = drive(E.GraphEstimator(E.EstimatorConfig(lag=lag)), 150, seed=seed)
+    full, _ = drive(E.GraphEstimator(E.EstimatorConfig(lag=10_000)), 150, seed=seed)
     a, b = short[-1].source, full[-1].source
     sig = math.sqrt(np.linalg.eigvalsh(full[-1].source_cov)[-1])
-    assert np.linalg.norm(a - b) < 0.2 * sig
+    assert np.linalg.norm(a - b) < 0.01 * sig
+    assert np.allclose(short[-1].source_cov, full[-1].source_cov, rtol=0.05)
 
 
 def test_joint_covariance_consistent_with_marginal():

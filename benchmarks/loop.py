@@ -1,0 +1,180 @@
+"""Closed-loop latency: bearing published -> next SET_POSITION_TARGET_LOCAL_NED on mavlink/in.
+
+    python benchmarks/loop.py [--steps 1000] [--rate 20] [--warmup 120]
+
+The service runs in this process on its own Zenoh session (listening on a free
+loopback port); a minimal MAVLink vehicle on a second session (connected over
+``tcp/127.0.0.1``) answers every target at once: LOCAL_POSITION_NED at the target, then
+a bearing (paper-2016 noise). The clock starts when the bearing is put and stops when
+the next target frame arrives on the vehicle's ``mavlink/in`` key. ``--warmup`` steps
+first grow the graph (the issue's "120-step graph"), then ``--steps`` are timed at
+``--rate`` Hz. In the same run a raw Zenoh ping/pong between the same two sessions, at
+the same rate and payload size, gives the transport's own round trip. The service's
+compute per step (estimator update + journal + planning) is read from its own timings.
+
+Prints a table and, last, one JSON line
+``{"loop_p50_ms", "loop_p99_ms", "ping_p50_ms", "overhead_p50_ms", "plan_p50_ms", ...}``
+where overhead = loop - ping - (update + plan) at p50.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import queue
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from robustloc.bridges import keys
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.bridges.messages import Bearing
+from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.graphs.models import azimuth, wrap_angle
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+
+SOURCE = np.array([0.0, 1.0])
+BOUND = math.radians(10.0)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class FakeVehicle:
+    """Heartbeat (GUIDED, armed), and an instant arrival + bearing for every target."""
+
+    def __init__(self, session, prefix: str = "robustloc") -> None:
+        self.link = MavlinkLink(session, 1, side="vehicle", prefix=prefix, source_system=1, source_component=1)
+        self.targets: queue.Queue = queue.Queue()
+        self.link.add_callback(self._on_msg)
+        self.bearing_pub = session.declare_publisher(keys.bearing(prefix, 1))
+        self.t_ms = 0
+        self.rng = np.random.default_rng(7)
+        self._stop = threading.Event()
+        self._hb = threading.Thread(target=self._heartbeats, daemon=True)
+        self._hb.start()
+
+    def _on_msg(self, msg) -> None:
+        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+            self.targets.put((time.perf_counter(), float(msg.x), float(msg.y)))
+
+    def _heartbeats(self) -> None:
+        while not self._stop.is_set():
+            self.link.send(self.link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))  # rover, ardupilot, GUIDED, armed
+            self._stop.wait(0.5)
+
+    def position(self, x: float, y: float) -> None:
+        self.link.send(self.link.mav.local_position_ned_encode(self.t_ms, x, y, 0, 0, 0, 0))
+
+    def bearing(self, x: float, y: float) -> float:
+        m = wrap_angle(azimuth(SOURCE, [x, y]) + self.rng.uniform(-BOUND, BOUND))
+        b = Bearing(vehicle=1, time=self.t_ms / 1000.0, azimuth=m, frame="world", sigma=BOUND / math.sqrt(3))
+        payload = b.to_bytes()
+        t0 = time.perf_counter()
+        self.bearing_pub.put(payload)
+        return t0
+
+    def close(self) -> None:
+        self._stop.set()
+        self._hb.join(2)
+        self.bearing_pub.undeclare()
+        self.link.close()
+
+
+def ping_pong(a, b, n: int, rate: float, size: int) -> np.ndarray:
+    """Round trip b -> a -> b of ``size``-byte payloads, one every 1/rate s."""
+    got: queue.Queue = queue.Queue()
+    pong_pub = a.declare_publisher("bench/pong")
+    sub_a = a.declare_subscriber("bench/ping", lambda s: pong_pub.put(s.payload.to_bytes()))
+    sub_b = b.declare_subscriber("bench/pong", lambda s: got.put(time.perf_counter()))
+    ping_pub = b.declare_publisher("bench/ping")
+    payload = bytes(size)
+    out = []
+    time.sleep(0.2)
+    for i in range(n):
+        t_next = time.perf_counter() + 1.0 / rate
+        t0 = time.perf_counter()
+        ping_pub.put(payload)
+        try:
+            t1 = got.get(timeout=2.0)
+            out.append(t1 - t0)
+        except queue.Empty:
+            pass
+        time.sleep(max(0.0, t_next - time.perf_counter()))
+    for x in (sub_a, sub_b, ping_pub, pong_pub):
+        x.undeclare()
+    return np.array(out) * 1e3
+
+
+def run(steps: int, rate: float, warmup: int) -> dict:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    a = open_session(ZenohSettings(listen=(endpoint,)))
+    b = open_session(ZenohSettings(connect=(endpoint,)))
+    tmp = Path(tempfile.mkdtemp(prefix="robustloc-loop-"))
+    config = ServiceConfig(journal=str(tmp / "journal.db"), max_steps=0, criterion="posterior-d")
+    lat, comp, plan, upd = [], [], [], []
+    vehicle = FakeVehicle(b)
+    try:
+        with Service(config, session=a) as svc:
+            vehicle.position(0.0, 0.0)
+            t_first, x, y = vehicle.targets.get(timeout=20)
+            for k in range(warmup + steps):
+                t_next = time.perf_counter() + 1.0 / rate
+                vehicle.t_ms += 100
+                vehicle.position(x, y)
+                t0 = vehicle.bearing(x, y)
+                t1, x, y = vehicle.targets.get(timeout=10)
+                if k >= warmup:
+                    lat.append(1e3 * (t1 - t0))
+                    tm = dict(svc.core.timings)
+                    upd.append(tm.get("update_ms", math.nan))
+                    plan.append(tm.get("plan_ms", math.nan))
+                    comp.append(upd[-1] + plan[-1])
+                time.sleep(max(0.0, t_next - time.perf_counter()))
+            bearings = svc.core.state()["estimate"]["bearings"]
+        payload_size = len(Bearing(vehicle=1, time=1.0, azimuth=0.1, frame="world", sigma=0.1).to_bytes())
+        ping = ping_pong(a, b, steps, rate, payload_size)
+    finally:
+        vehicle.close()
+        b.close()
+        a.close()
+    lat, comp, plan, upd = map(np.array, (lat, comp, plan, upd))
+    p = lambda v, q: float(np.percentile(v, q))  # noqa: E731
+    return {"lat": lat, "ping": ping, "comp": comp, "plan": plan, "upd": upd, "bearings": bearings, "p": p}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--rate", type=float, default=20.0)
+    ap.add_argument("--warmup", type=int, default=120)
+    args = ap.parse_args()
+    r = run(args.steps, args.rate, args.warmup)
+    p = r["p"]
+    print(f"machine: {platform.machine()} python {platform.python_version()}; {args.steps} steps at "
+          f"{args.rate:g} Hz after {args.warmup} warm-up steps; graph ended with {r['bearings']} bearings")
+    print(f"{'':<28}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}")
+    for name, v in (("loop (bearing -> target)", r["lat"]), ("zenoh ping/pong", r["ping"]),
+                    ("service: estimator update", r["upd"]), ("service: planning", r["plan"]),
+                    ("service: update + plan", r["comp"])):
+        print(f"{name:<28}{p(v, 50):>9.3f}{p(v, 99):>9.3f}{v.max():>9.3f}")
+    overhead = p(r["lat"], 50) - p(r["ping"], 50) - p(r["comp"], 50)
+    print(f"overhead beyond ping + update + plan at p50: {overhead:.3f} ms")
+    print(json.dumps({"loop_p50_ms": round(p(r["lat"], 50), 3), "loop_p99_ms": round(p(r["lat"], 99), 3),
+                      "loop_max_ms": round(float(r["lat"].max()), 3), "ping_p50_ms": round(p(r["ping"], 50), 3),
+                      "overhead_p50_ms": round(overhead, 3), "plan_p50_ms": round(p(r["plan"], 50), 3),
+                      "update_p50_ms": round(p(r["upd"], 50), 3), "steps": args.steps, "rate_hz": args.rate}))
+
+
+if __name__ == "__main__":
+    main()
