@@ -157,9 +157,38 @@ class EstimateSnapshot:
     failure: str = ""
 
 
+class _Rows:
+    """A growable (n, width) float array: ``append`` amortised O(1), views by index."""
+
+    def __init__(self, first: np.ndarray) -> None:
+        first = np.asarray(first, dtype=float)
+        self._a = np.empty((16,) + first.shape)
+        self._a[0] = first
+        self._n = 1
+
+    def append(self, row) -> None:
+        if self._n == len(self._a):
+            self._a = np.concatenate([self._a, np.empty_like(self._a)])
+        self._a[self._n] = row
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, k):
+        return self.array[k]
+
+    def __setitem__(self, k, value) -> None:
+        self.array[k] = value
+
+    @property
+    def array(self) -> np.ndarray:
+        return self._a[:self._n]
+
+
 class _VehicleTrack:
     def __init__(self, start: np.ndarray) -> None:
-        self.poses = [start]          # latest estimate of each pose (x, y, theta)
+        self.poses = _Rows(start)       # latest estimate of each pose (x, y, theta)
         self.dead_reckoned = [start[:2].copy()]
         self.steps: list[tuple[np.ndarray, float]] = []  # (displacement, heading) per step
 
@@ -176,6 +205,11 @@ class _EstimatorBase:
         self.tracks: dict[int, _VehicleTrack] = {}
         self.bearings: list[BearingRecord] = []
         self.step = 0
+        self._b_vehicle: _Rows | None = None   # per bearing: vehicle, pose index, azimuth, body?
+        self._update_marks: list[int] = []     # number of bearings at each update()
+        self._ba_pos: np.ndarray | None = None  # bearing_arrays cache
+        self._ba_m: np.ndarray | None = None
+        self._ba_n = 0
 
     # -- input ---------------------------------------------------------------------------
     def add_vehicle(self, vehicle: int, start_pose) -> None:
@@ -240,6 +274,11 @@ class _EstimatorBase:
             raise InputError(f"duplicate bearing {a:.6f} rad at pose {k} of vehicle {vehicle}")
         self._on_bearing(rec)
         self.bearings.append(rec)
+        row = (vehicle, k, a, 1.0 if frame == "body" else 0.0)
+        if self._b_vehicle is None:
+            self._b_vehicle = _Rows(np.array(row))
+        else:
+            self._b_vehicle.append(row)
         return rec
 
     # -- helpers -------------------------------------------------------------------------
@@ -249,12 +288,37 @@ class _EstimatorBase:
         return wrap_angle(rec.azimuth + self.tracks[rec.vehicle].poses[rec.pose_index][2])
 
     def bearing_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (K, 2) of every bearing (latest estimates) and world azimuths (K,)."""
-        if not self.bearings:
+        """Positions (K, 2) of every bearing (latest pose estimates) and world azimuths (K,).
+
+        Cached: only bearings appended in the last ``lag`` updates can sit on a pose the
+        smoother still moves, so only those are re-gathered (vectorised); the rest keep
+        their final values. O(lag) per call after the first.
+        """
+        n = len(self.bearings)
+        if n == 0:
             return np.zeros((0, 2)), np.zeros(0)
-        u = np.array([self.tracks[b.vehicle].poses[b.pose_index][:2] for b in self.bearings])
-        m = np.array([self.world_azimuth(b) for b in self.bearings])
-        return u, m
+        lag = getattr(self.config, "lag", 10)
+        marks = self._update_marks
+        fresh_from = marks[-lag - 1] if len(marks) > lag else 0
+        start = min(fresh_from, self._ba_n)
+        if self._ba_pos is None or len(self._ba_pos) < n:
+            cap = max(64, 2 * n)
+            pos, m = np.empty((cap, 2)), np.empty(cap)
+            if self._ba_pos is not None:
+                pos[:self._ba_n], m[:self._ba_n] = self._ba_pos[:self._ba_n], self._ba_m[:self._ba_n]
+            self._ba_pos, self._ba_m = pos, m
+        rows = self._b_vehicle.array[start:n]
+        veh, idx, az, body = rows[:, 0].astype(int), rows[:, 1].astype(int), rows[:, 2], rows[:, 3] > 0
+        poses = np.empty((len(rows), 3))
+        for v, tr in self.tracks.items():
+            mask = veh == v
+            if mask.any():
+                poses[mask] = tr.poses.array[idx[mask]]
+        w = np.where(body, az + poses[:, 2], az)
+        self._ba_pos[start:n] = poses[:, :2]
+        self._ba_m[start:n] = np.pi - np.mod(np.pi - w, 2.0 * np.pi)
+        self._ba_n = n
+        return self._ba_pos[:n].copy(), self._ba_m[:n].copy()
 
     def pose(self, vehicle: int) -> np.ndarray:
         """Latest pose estimate (x, y, theta) of ``vehicle``."""
@@ -305,6 +369,7 @@ class PseudoLinearEstimator(_EstimatorBase):
     def update(self) -> EstimateSnapshot:
         t0 = time.perf_counter()
         self.step += 1
+        self._update_marks.append(len(self.bearings))
         x, cov, reason = self.observability()
         if x is not None and cov is None:
             u, m = self.bearing_arrays()
@@ -510,6 +575,7 @@ class GraphEstimator(_EstimatorBase):
         """Flush pending factors into iSAM2 and return the new estimate."""
         t0 = time.perf_counter()
         self.step += 1
+        self._update_marks.append(len(self.bearings))
         self._tick += 1.0
         reason = failure = ""
         entering = False

@@ -333,7 +333,12 @@ def _guard_setup(state: PlannerState, criterion: Criterion, guard: TrapGuard):
     rng = float(math.hypot(d[0], d[1]))
     cov = state.source_covariance
     sigma_max = float(math.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0))) if np.all(np.isfinite(cov)) else math.inf
-    spread = angular_spread(state.azimuths)
+    # the spread of bearing lines only grows with more bearings, so for the warm-up test
+    # the last 256 suffice when they already pass (O(1) instead of an O(K log K) sort)
+    m = state.azimuths
+    spread = angular_spread(m[-256:])
+    if m.shape[0] > 256 and spread < math.radians(guard.min_spread_deg):
+        spread = angular_spread(m)
     info = {"enabled": guard.enabled, "requested": criterion.key, "sigma_max": sigma_max,
             "spread_deg": math.degrees(spread), "range": rng, "warmup": None}
     used = criterion

@@ -337,22 +337,24 @@ class ServiceCore:
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
 
     def flush(self, now: float) -> None:
-        """Journal every staged event and an ``update`` marker in one durable transaction,
-        apply them to the estimator, run one update, then finish steps and plan."""
+        """Apply the staged events and run one estimator update, plan every idle vehicle
+        (in turn, each seeing the others' pending moves), then make events, the update
+        marker and the plans durable in *one* transaction (one fsync per step), and only
+        then publish and command. A crash before the commit leaves no trace outside."""
         if not self._staged:
             return
         staged, self._staged = self._staged, []
         n_bearings = sum(1 for kind, _v, _e in staged if kind == "bearing")
         batch = staged + [("update", None, {"bearings": n_bearings})]
-        seqs = self.journal.append_many(batch)
         t0 = time.perf_counter()
         snap = None
         completed: list[VehicleState] = []
-        for (kind, v, ev), seq in zip(batch, seqs):
+        refused: list[tuple[int, str]] = []
+        for i, (kind, v, ev) in enumerate(batch):
             try:
                 out = apply_event(self.est, (kind, ev))
             except InputError as exc:  # journaled, and refused the same way on replay
-                self.reject(kind, f"estimator refused journal #{seq}: {exc}", publish=False)
+                refused.append((i, f"{kind}: {exc}"))
                 continue
             if out is not None:
                 snap = out
@@ -366,17 +368,22 @@ class ServiceCore:
         self.counters["updates"] += 1
         self.snapshot = snap
         self.last_update_wall = now
-        if snap is not None and snap.failure:
-            self.counters["estimator.failures"] += 1
-            self.reject("estimator", snap.failure, publish=False)
         for vs in completed:
             vs.steps += 1
             vs.phase, vs.target, vs.arrival_time = "idle", None, None
             self._check_budgets(vs)
+        decisions = [(vs, self._decide(vs)) for vs in self.vehicles.values() if self._can_plan(vs)]
+        t1 = time.perf_counter()
+        seqs = self.journal.append_many(batch + [("plan", vs.vehicle, p.to_dict()) for vs, p in decisions])
+        self.timings["journal_ms"] = 1e3 * (time.perf_counter() - t1)
+        for i, why in refused:
+            self.reject("estimator", f"refused journal #{seqs[i]}: {why}", publish=False)
+        if snap is not None and snap.failure:
+            self.counters["estimator.failures"] += 1
+            self.reject("estimator", snap.failure, publish=False)
+        for vs, plan in decisions:
+            self._act(vs, plan, now)
         self.publish_estimate()
-        for vs in self.vehicles.values():
-            if vs.phase == "idle" and self.mission == "running" and vs.link == "ready":
-                self._plan_and_send(vs, now)
 
     def handle_mavlink(self, vehicle: int, msg: Any, now: float) -> None:
         vs = self.vehicles.get(vehicle)
@@ -485,9 +492,11 @@ class ServiceCore:
         if all(o.phase == "done" for o in self.vehicles.values()):
             self._set_mission("completed", f"step budget met: {self.config.max_steps} steps per vehicle")
 
-    def _plan_and_send(self, vs: VehicleState, now: float) -> None:
-        if vs.phase != "idle" or vs.link != "ready" or self.mission != "running" or not vs.telemetry:
-            return
+    def _can_plan(self, vs: VehicleState) -> bool:
+        return vs.phase == "idle" and vs.link == "ready" and self.mission == "running" and bool(vs.telemetry)
+
+    def _decide(self, vs: VehicleState) -> Plan:
+        """Choose the vehicle's next target and take it as pending (in memory only)."""
         t0 = time.perf_counter()
         heading, criterion, score = self.plan(vs)
         self.timings["plan_ms"] = 1e3 * (time.perf_counter() - t0)
@@ -497,11 +506,21 @@ class ServiceCore:
         step = sum(o.steps for o in self.vehicles.values())
         plan = Plan(vehicle=vs.vehicle, step=step, heading=heading, target=(target[0], target[1], 0.0),
                     criterion=criterion, score=score if math.isfinite(score) else 0.0, time=cur[0])
-        self.journal.append("plan", plan.to_dict(), vehicle=vs.vehicle)
         self.last_plan[vs.vehicle] = plan
         vs.target, vs.heading, vs.phase, vs.resends = target, heading, "moving", 0
+        return plan
+
+    def _act(self, vs: VehicleState, plan: Plan, now: float) -> None:
+        """Publish a journaled plan and command the vehicle."""
         self.out.publish("plan", plan.to_bytes())
         self._send_target(vs, now)
+
+    def _plan_and_send(self, vs: VehicleState, now: float) -> None:
+        if not self._can_plan(vs):
+            return
+        plan = self._decide(vs)
+        self.journal.append("plan", plan.to_dict(), vehicle=vs.vehicle)
+        self._act(vs, plan, now)
 
     def _send_target(self, vs: VehicleState, now: float, resend: bool = False) -> None:
         if vs.link != "ready":

@@ -190,3 +190,25 @@ def test_estimation_error_carries_variable():
     err = EstimationError("x", variable="source")
     assert err.variable == "source"
     assert E.describe_key(E.pose_key(3, 17)) == "pose v3#17"
+
+
+@pytest.mark.parametrize("frame", ["world", "body"])
+def test_bearing_arrays_cache_equals_naive_gather(frame):
+    est = E.GraphEstimator()
+    rng = np.random.default_rng(0)
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    u = np.zeros(2)
+    for k in range(60):
+        if k:
+            a = azimuth(SOURCE, u) + math.pi / 2
+            u = motion_step(u, a, 0.01)
+            est.add_odometry(1, 0.01 * np.array([math.cos(a), math.sin(a)]), a)
+        est.add_bearing(1, wrap_angle(azimuth(SOURCE, u) + rng.uniform(-BOUND, BOUND)), frame=frame)
+        if k % 7 == 3:   # a late bearing on an older pose still in the window
+            est.add_bearing(1, wrap_angle(azimuth(SOURCE, u) + 0.01), frame=frame, pose_index=max(0, k - 3))
+        est.update()
+        pos, m = est.bearing_arrays()
+        naive_u = np.array([est.tracks[b.vehicle].poses[b.pose_index][:2] for b in est.bearings])
+        naive_m = np.array([est.world_azimuth(b) for b in est.bearings])
+        assert np.array_equal(pos, naive_u)
+        assert np.allclose(np.cos(m), np.cos(naive_m), atol=1e-12) and np.allclose(np.sin(m), np.sin(naive_m), atol=1e-12)
