@@ -50,6 +50,10 @@ def register(subparsers: Any) -> None:
                    help="parameter default, e.g. FS_GCS_ENABLE=1 (repeatable)")
     p.add_argument("--prefix", default="robustloc", help="Zenoh key prefix (default robustloc)")
     p.add_argument("--no-zenoh", action="store_true", help="no Zenoh session: MAVLink over --udp only")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key (32 bytes, mode 0600) for the Zenoh MAVLink link")
+    p.add_argument("--allow-unsigned", action="append", default=[], metavar="MSG",
+                   help="message accepted unsigned when signing, e.g. HEARTBEAT (repeatable)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
     add_zenoh_arguments(p)
     p.set_defaults(func=run)
@@ -68,7 +72,12 @@ def run(args: argparse.Namespace) -> int:
             from robustloc.bridges.zenoh_session import open_session, settings_from_args
 
             session = stack.enter_context(open_session(settings_from_args(args)))
-        vehicle = SitlVehicle(scenario, config, session=session)
+        signing = None
+        if args.signing_key:
+            from robustloc.bridges.signing import SigningConfig
+
+            signing = SigningConfig(key_file=args.signing_key, allow_unsigned=frozenset(args.allow_unsigned))
+        vehicle = SitlVehicle(scenario, config, session=session, signing=signing)
         logger.info("sim: vehicle %d, scenario %s, %s, seed entropy %d", args.vehicle, scenario.name,
                     "lockstep" if args.lockstep else "realtime", vehicle.rover.seed_sequence.entropy)
         previous = {}

@@ -47,7 +47,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.errors import ConfigError, InputError, TransportError
-from robustloc.graphs.models import wrap_angle
+from robustloc.graphs.models import MotionNoise, wrap_angle
 from robustloc.sim.scenarios import Scenario
 from robustloc.sim.sensors import BearingReading, CameraSensor, Goniometer
 
@@ -501,8 +501,6 @@ class Rover:
         d = target - self.belief
         length = float(math.hypot(d[0], d[1]))
         heading = float(math.atan2(d[1], d[0])) if length > 0 else self.belief_heading
-        from robustloc.graphs.models import MotionNoise
-
         noise = MotionNoise(self.params["SIM_STEP_ERR"], math.radians(self.params["SIM_HDG_ERR"]))
         true_len, true_heading = noise.sample(self._motion_rng, heading, length)  # always two draws
         true_end = self.true_pos + true_len * np.array([math.cos(true_heading), math.sin(true_heading)])
@@ -554,11 +552,16 @@ class Rover:
         extra: dict[str, Any] = {"bearing": {"measured": reading.azimuth, "true": reading.true_azimuth,
                                              "frame": reading.frame, "seq": reading.seq}}
         if self.camera is not None and self.camera_sinks:
-            shot, payload = self.camera.capture(self.vehicle, self.time_ms / 1000.0, self.true_pos,
-                                                self.true_heading, bound, reported_heading=self.belief_heading)
-            for sink in list(self.camera_sinks):
-                self._call_sink(sink, shot, payload)
-            extra["camera"] = {"shown": shot.azimuth, "true": shot.true_azimuth, "seq": shot.seq}
+            try:
+                shot, payload = self.camera.capture(self.vehicle, self.time_ms / 1000.0, self.true_pos,
+                                                    self.true_heading, bound, reported_heading=self.belief_heading)
+            except Exception:  # the renderer is foreign code: a failed frame must not stop the vehicle
+                self.sink_errors += 1
+                logger.exception("camera frame failed")
+            else:
+                for sink in list(self.camera_sinks):
+                    self._call_sink(sink, shot, payload)
+                extra["camera"] = {"shown": shot.azimuth, "true": shot.true_azimuth, "seq": shot.seq}
         self._truth(event, **extra)
 
     # --- modes, arming, failsafe --------------------------------------------------------
@@ -648,7 +651,11 @@ class Rover:
             return
         if mtype != "HEARTBEAT" and not self._for_me(msg):
             return
-        handler(msg, wall)
+        try:
+            handler(msg, wall)
+        except (ValueError, TypeError, OverflowError, struct.error) as exc:
+            # a message pymavlink decoded but whose content we cannot use: drop it, keep flying
+            logger.warning("dropped %s from %d/%d: %s", mtype, msg.get_srcSystem(), msg.get_srcComponent(), exc)
 
     def _on_heartbeat(self, msg: Any, wall: float) -> None:
         if msg.get_srcSystem() == int(self.params["SYSID_MYGCS"]):
@@ -676,7 +683,7 @@ class Rover:
             else:
                 result = M.MAV_RESULT_UNSUPPORTED
         elif command == M.MAV_CMD_DO_SET_MODE:
-            if not (int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) or not math.isfinite(p[1]):
+            if not (math.isfinite(p[0]) and math.isfinite(p[1])) or not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 result = M.MAV_RESULT_UNSUPPORTED
             else:
                 result = M.MAV_RESULT_ACCEPTED if self.set_mode(int(p[1])) else M.MAV_RESULT_FAILED
@@ -969,17 +976,21 @@ class SitlVehicle:
 
     ``session``: an open zenoh.Session (optional): MAVLink over Zenoh, bearings on
     ``<prefix>/<vehicle>/bearing``, camera frames on ``<prefix>/<vehicle>/camera``,
-    truth on ``<prefix>/sim/truth``. ``config.udp``: mavutil device strings.
+    truth on ``<prefix>/sim/truth``; ``signing``: a
+    :class:`robustloc.bridges.signing.SigningConfig` for the Zenoh MAVLink link (the
+    link then drops unsigned or badly signed frames). ``config.udp``: mavutil device
+    strings (unsigned).
     Extra in-process sinks (tests) can be added before :meth:`start`.
     """
 
     def __init__(self, scenario: Scenario, config: SitlConfig = SitlConfig(), *, session: Any = None,
-                 transports: Iterable[Transport] = ()) -> None:
+                 transports: Iterable[Transport] = (), signing: Any = None) -> None:
         if config.tick_us <= 0 or config.tick_us % 1000:
             raise ConfigError(f"tick_us must be a positive whole number of ms, got {config.tick_us}")
         self.scenario = scenario
         self.config = config
         self.session = session
+        self.signing = signing
         self.rover = Rover(scenario, vehicle=config.vehicle, seed=config.seed, params=dict(config.params),
                            camera=True if config.camera else None)
         self._inbox: queue.Queue = queue.Queue()
@@ -1032,7 +1043,7 @@ class SitlVehicle:
         if self.session is not None:
             from robustloc.bridges import keys
 
-            z = ZenohTransport(self.session, cfg.vehicle, self.deliver, prefix=cfg.prefix)
+            z = ZenohTransport(self.session, cfg.vehicle, self.deliver, prefix=cfg.prefix, signing=self.signing)
             self._owned.append(z)
             rover.transports.append(z)
             bearing_pub = self.session.declare_publisher(keys.bearing(cfg.prefix, cfg.vehicle))

@@ -11,6 +11,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
@@ -461,3 +463,20 @@ def test_tcp_transport_and_sink_failures_do_not_stop_the_rover():
             assert v.rover.sink_errors == 1 and v.state().legs_completed == 1
         finally:
             gcs.close()
+
+_floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32), st.sampled_from([0.0, 1.0, 15.0]))
+
+
+@settings(max_examples=150, deadline=None)
+@given(command=st.one_of(st.integers(0, 65535), st.sampled_from([176, 400, 511, 512, 520, 178, 20, 510])),
+       params=st.lists(_floats, min_size=7, max_size=7))
+def test_every_command_long_is_acked_and_never_breaks_the_rover(command, params):
+    rover = Rover(PAPER, seed=0)
+    rec = Recorder()
+    rover.transports.append(rec)
+    rover.handle(_gcs_msg("command_long", 1, 1, command, 0, *params), 0.0)
+    acks = rec.of("COMMAND_ACK")
+    assert len(acks) == 1 and acks[0].command == command
+    assert acks[0].result in (M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_FAILED, M.MAV_RESULT_UNSUPPORTED,
+                              M.MAV_RESULT_DENIED)
+    assert np.all(np.isfinite(rover.belief)) and not rover.busy

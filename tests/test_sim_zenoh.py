@@ -17,10 +17,18 @@ from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.vehicle import GUIDED, POSITION_ONLY_MASK, SitlConfig, SitlVehicle
 
 
-def _command(link, command, *params):
+def _command(link, command, *params, timeout: float = 3.0):
     p = list(params) + [0.0] * (7 - len(params))
     link.send(link.mav.command_long_encode(1, 1, command, 0, *p))
-    return link.recv_match("COMMAND_ACK", timeout=3, condition=lambda m: m.command == command)
+    return link.recv_match("COMMAND_ACK", timeout=timeout, condition=lambda m: m.command == command)
+
+
+def _get(q: queue.Queue, what: str, sitl: SitlVehicle, timeout: float = 10.0):
+    try:
+        return q.get(timeout=timeout)
+    except queue.Empty:
+        raise AssertionError(f"no {what} within {timeout} s; rover {sitl.state()}, "
+                             f"sink errors {sitl.rover.sink_errors}") from None
 
 
 def test_gcs_link_drives_rover_and_bearing_arrives(zenoh_pair):
@@ -43,23 +51,42 @@ def test_gcs_link_drives_rover_and_bearing_arrives(zenoh_pair):
                                                                 0.01, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
         pos = link.recv_match("LOCAL_POSITION_NED", timeout=5, condition=lambda m: abs(m.x - 0.01) < 1e-6)
         assert pos is not None
-        b = Bearing.from_bytes(bearings.get(timeout=5))
+        b = Bearing.from_bytes(_get(bearings, 'bearing', sitl))
         assert b.vehicle == 1 and b.frame == "world" and b.sensor == "goniometer"
         assert b.time == pytest.approx(pos.time_boot_ms / 1000.0)
         assert b.sigma == pytest.approx(math.radians(10.0) / math.sqrt(3.0))
         # the source (0, 1) is east of the robot: azimuth near +90 deg, within the 10 deg bound
         assert abs(b.azimuth - math.pi / 2) < math.radians(10.0) + math.radians(1.0)
 
-        image, meta = vision.decode_frame(frames.get(timeout=5))
+        image, meta = vision.decode_frame(_get(frames, 'camera frame', sitl))
         assert meta.vehicle == 1 and meta.time == pytest.approx(b.time)
         det = vision.detect_source(image, meta.camera)
         assert det.ok and abs(det.azimuth - math.pi / 2) < math.radians(12.0)
 
         records = []
         while len(records) < 1 or records[-1]["event"] != "arrival":
-            records.append(json.loads(truth.get(timeout=5)))
+            records.append(json.loads(_get(truth, 'truth record', sitl)))
         arrival = records[-1]
         assert arrival["believed"][0] == pytest.approx(0.01, abs=1e-6)
         assert arrival["bearing"]["measured"] == pytest.approx(b.azimuth)
     for s in subs:
         s.undeclare()
+
+
+def test_signed_link_obeys_signed_gcs_and_ignores_unsigned(zenoh_pair, tmp_path):
+    from robustloc.bridges.signing import SigningConfig, generate_key_file
+
+    key = generate_key_file(str(tmp_path / "fleet.key"))
+    rover_signing = SigningConfig(key_file=key, timestamp_file=str(tmp_path / "rover.ts"))
+    gcs_signing = SigningConfig(key_file=key, link_id=1, timestamp_file=str(tmp_path / "gcs.ts"))
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(seed=4), session=zenoh_pair.a, signing=rover_signing)
+    with sitl, \
+            MavlinkLink(zenoh_pair.b, 1, side="gcs", source_system=250, source_component=190) as plain, \
+            MavlinkLink(zenoh_pair.b, 1, side="gcs", source_system=255, source_component=190,
+                        signing=gcs_signing) as signed:
+        assert signed.recv_match("HEARTBEAT", timeout=5) is not None  # the rover signs, we verify
+        # unsigned: dropped by the rover's link (no ack within a second; a signed one takes ms)
+        assert _command(plain, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout=1.0) is None
+        assert not sitl.state().armed
+        ack = _command(signed, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED and sitl.state().armed

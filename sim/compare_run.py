@@ -1,0 +1,197 @@
+"""One Monte Carlo run of the criterion comparison, in-process (no Zenoh).
+
+Simulated robot (paper §3.3, DESIGN §3):
+
+- truth: ``u_{k+1} = u_k + r_true (cos a_true, sin a_true)`` with ``(r_true, a_true) =
+  MotionNoise.sample(commanded alpha, r)`` (bounded uniform);
+- odometry believes the *commanded* step: the estimator gets the world displacement
+  ``r (cos alpha, sin alpha)`` and heading ``alpha``;
+- bearings: ``m = wrap(atan2(s - u_true) + e)``, ``e ~ U(-b, b)``, in the world frame, or
+  in the body frame of the true heading for ``sensor_frame = "body"``.
+
+Randomness: the run's :class:`numpy.random.SeedSequence` is ``SeedSequence([seed, run])``;
+it spawns three independent streams (motion, bearing, strategy). The stream of run i is
+the same for every strategy, so strategies see the same noise draws step by step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from robustloc.errors import RobustlocError
+from robustloc.graphs.estimator import EstimatorConfig, make_estimator
+from robustloc.graphs.models import azimuth, azimuth_gradient, wrap_angle
+from robustloc.sim.scenarios import Scenario
+from robustloc.sim.strategies import Decision, Knowledge, Strategy
+
+#: runs.csv columns, in order. Units: m, rad; ``crlb`` = sqrt(tr(J^-1)) m; nan when undefined.
+COLUMNS = ("strategy", "estimator", "run", "seed", "step", "true_x", "true_y", "est_x", "est_y", "error",
+           "observable", "robot_x", "robot_y", "distance", "heading", "criterion", "criterion_value",
+           "mode", "crlb", "nees")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One (strategy, run) of a comparison. ``seed``: base seed; ``run``: run index."""
+
+    scenario: Scenario
+    strategy: str
+    estimator: str
+    run: int
+    seed: int
+    steps: int
+    guard: bool = True
+    candidates: int = 360
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Rows (tuples in COLUMNS order, floats unformatted), wall and CPU time of the run (s),
+    estimator failures (GTSAM updates rolled back)."""
+
+    spec: RunSpec
+    rows: tuple
+    seconds: float
+    failures: int
+    cpu_seconds: float = 0.0
+    crash: str = ""            # "step k: Type: message" when the estimator raised; the run then
+                               # drives on blind (no estimate) so every run has ``steps`` rows
+    planner_errors: int = 0    # plans that raised; the fallback heading was used instead
+
+
+def run_seed(seed: int, run: int) -> np.random.SeedSequence:
+    """The run's seed sequence: ``SeedSequence([seed, run])`` (same for every strategy)."""
+    return np.random.SeedSequence([int(seed), int(run)])
+
+
+class CrlbAccumulator:
+    """Cramér-Rao bound of a driven path with known positions (DESIGN §4).
+
+    ``J = sum_k g_k g_k^T / sigma_m^2``, ``g_k = azimuth_gradient(s*, u_k)`` at the true source
+    and true positions; :meth:`sqrt_trace` = sqrt(tr(J^-1)) in m, inf while J has rank < 2.
+    """
+
+    def __init__(self, source, bearing_std: float) -> None:
+        self.source = np.asarray(source, dtype=float)
+        self.inv_var = 1.0 / float(bearing_std) ** 2
+        self.info = np.zeros((2, 2))
+
+    def add(self, position) -> None:
+        g = azimuth_gradient(self.source, np.asarray(position, dtype=float))
+        self.info += np.outer(g, g) * self.inv_var
+
+    def sqrt_trace(self) -> float:
+        return crlb_sqrt_trace(self.info)
+
+
+def crlb_sqrt_trace(info) -> float:
+    """sqrt(tr(J^-1)) of a 2x2 information matrix; inf when J is (numerically) singular."""
+    j = np.asarray(info, dtype=float)
+    det = j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0]
+    tr = j[0, 0] + j[1, 1]
+    if not (np.isfinite(det) and tr > 0 and det > 1e-12 * tr * tr):
+        return math.inf
+    return math.sqrt(tr / det)          # tr(J^-1) = tr(J) / det(J) for 2x2
+
+
+def crlb_of_path(source, positions, bearing_std: float) -> float:
+    """sqrt(tr(J^-1)) for bearings from ``positions`` (K, 2) to ``source`` with std sigma_m (rad)."""
+    acc = CrlbAccumulator(source, bearing_std)
+    for p in np.asarray(positions, dtype=float).reshape(-1, 2):
+        acc.add(p)
+    return acc.sqrt_trace()
+
+
+def _nees(err: np.ndarray, cov) -> float:
+    if cov is None:
+        return math.nan
+    c = np.asarray(cov, dtype=float)
+    if c.shape != (2, 2) or not np.all(np.isfinite(c)):
+        return math.nan
+    det = c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0]
+    if not det > 0:
+        return math.nan
+    x, y = err
+    return float((c[1, 1] * x * x - 2.0 * c[0, 1] * x * y + c[0, 0] * y * y) / det)
+
+
+def simulate_run(spec: RunSpec) -> RunResult:
+    """Drive one run of ``spec.steps`` steps and return one row per step (1..steps)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    scn = spec.scenario
+    ss = run_seed(spec.seed, spec.run)
+    seed_word = int(ss.generate_state(1)[0])
+    rng_motion, rng_bearing, rng_strategy = (np.random.default_rng(s) for s in ss.spawn(3))
+    src = scn.source_array
+    u_true = scn.start_array.copy()
+    th_true = scn.start_heading
+    motion, step, bound = scn.motion_noise, scn.step, scn.bearing_bound
+    body = scn.sensor_frame == "body"
+    frame = "body" if body else "world"
+    strategy = Strategy(spec.strategy, step=step, motion=motion, bearing_std=scn.bearing_std,
+                        model_sigma=scn.model_sigma, initial_range=float(np.hypot(*(src - u_true))),
+                        guard=spec.guard, candidates=spec.candidates)
+    est = make_estimator(spec.estimator, EstimatorConfig(bearing_std=scn.bearing_std, motion=motion))
+    est.add_vehicle(1, (u_true[0], u_true[1], th_true))
+    crlb = CrlbAccumulator(src, scn.bearing_std)
+
+    def bearing() -> float:
+        m = wrap_angle(azimuth(src, u_true) + rng_bearing.uniform(-bound, bound))
+        return wrap_angle(m - th_true) if body else m
+
+    est.add_bearing(1, bearing(), frame=frame)
+    crlb.add(u_true)
+    snap = est.update()
+    first_azimuth = float(est.bearing_arrays()[1][0])
+    need_joint = strategy.family == "posterior"
+    rows = []
+    failures = planner_errors = 0
+    crash = ""
+    alpha = first_azimuth - math.pi / 2
+    for k in range(1, spec.steps + 1):
+        if not crash:
+            positions, azimuths = est.bearing_arrays()
+            joint = est.joint_covariance(1) if need_joint else None
+            know = Knowledge(positions=positions, azimuths=azimuths, current=est.pose(1)[:2], source=snap.source,
+                             joint_cov=joint, step_index=k - 1, first_azimuth=first_azimuth)
+            try:
+                dec = strategy.choose(know, rng_strategy)
+            except RobustlocError:
+                planner_errors += 1
+                dec = Decision(float(wrap_angle(azimuths[-1] - math.pi / 2)), math.nan, "", "planner-error")
+        else:
+            dec = Decision(alpha, math.nan, "", "estimator-crash")
+        alpha = dec.heading
+        r_true, a_true = motion.sample(rng_motion, alpha, step)
+        u_true = u_true + r_true * np.array([math.cos(a_true), math.sin(a_true)])
+        th_true = a_true
+        m_meas = bearing()
+        crlb.add(u_true)
+        if not crash:
+            try:
+                est.add_odometry(1, step * np.array([math.cos(alpha), math.sin(alpha)]), alpha)
+                est.add_bearing(1, m_meas, frame=frame)
+                snap = est.update()
+            except (RobustlocError, RuntimeError, IndexError, ValueError) as exc:
+                # an estimator bug must not kill a whole comparison: record it, count the run
+                first = (str(exc).strip().splitlines() or [""])[0]
+                crash = f"step {k}: {type(exc).__name__}: {first}"
+                snap = None
+        if snap is not None and snap.failure:
+            failures += 1
+        if snap is not None and snap.source is not None:
+            e = snap.source - src
+            ex, ey, err = float(snap.source[0]), float(snap.source[1]), float(np.hypot(*e))
+            nees = _nees(e, snap.source_cov) if snap.observable else math.nan
+        else:
+            ex = ey = err = nees = math.nan
+        rows.append((spec.strategy, spec.estimator, spec.run, seed_word, k, float(src[0]), float(src[1]),
+                     ex, ey, err, int(bool(snap is not None and snap.observable)), float(u_true[0]),
+                     float(u_true[1]), float(np.hypot(*(src - u_true))), alpha, dec.used, dec.score, dec.mode,
+                     crlb.sqrt_trace(), nees))
+    return RunResult(spec, tuple(rows), time.perf_counter() - t0, failures, time.process_time() - c0, crash,
+                     planner_errors)

@@ -1,0 +1,179 @@
+"""The criterion comparison harness (issue 3): outputs, determinism, CRLB, CLI errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from robustloc.cli import main as cli_main
+from robustloc.errors import ConfigError
+from robustloc.sim.compare import bootstrap_ci, checkpoints, compare
+from robustloc.sim.compare_run import COLUMNS, RunSpec, crlb_of_path, crlb_sqrt_trace, simulate_run
+from robustloc.sim.scenarios import load_scenario
+from robustloc.sim.strategies import STRATEGIES, parse_strategies
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cmp")
+    return compare("paper-2016", runs=3, steps=10, out=out, seed=1)
+
+
+def test_harness_three_runs_ten_steps_writes_every_output(small_run):
+    out = small_run.out
+    rows = _rows(out / "runs.csv")
+    assert len(rows) == len(STRATEGIES) * 3 * 10
+    assert tuple(rows[0].keys()) == COLUMNS
+    assert {r["strategy"] for r in rows} == set(STRATEGIES)
+    assert sorted({int(r["step"]) for r in rows}) == list(range(1, 11))
+    # every run has an estimate by the last step, and the reported error is |x* - x_hat|
+    for r in rows:
+        if r["step"] == "10":
+            err = math.hypot(float(r["est_x"]) - float(r["true_x"]), float(r["est_y"]) - float(r["true_y"]))
+            assert float(r["error"]) == pytest.approx(err, rel=1e-8)
+    for name in ("trajectories.png", "error.png", "crlb.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    md = (out / "summary.md").read_text()
+    assert "Measured wall time" in md and "identification-d circles" in md
+
+
+def test_summary_json_has_the_issue_keys(small_run):
+    summary = json.loads((small_run.out / "summary.json").read_text())
+    assert set(summary["strategies"]) == set(STRATEGIES)
+    cps = [str(c) for c in checkpoints(10)]
+    for name, entry in summary["strategies"].items():
+        for key in ("median_error", "divergent_runs", "final_distance", "crlb_ratio", "nees"):
+            assert key in entry, (name, key)
+        assert list(entry["median_error"]) == cps
+        assert 0 <= entry["divergent_runs"] <= 3
+        lo, hi = entry["median_error_ci"][cps[-1]]
+        assert lo <= entry["median_error"][cps[-1]] <= hi
+    assert summary["wall_seconds"] > 0
+    assert "goal_30_percent" in summary["claims"]
+
+
+def test_checkpoints_default_are_paper_steps():
+    assert checkpoints(120) == (40, 80, 120)
+
+
+def test_same_seed_gives_byte_identical_csv_and_jobs_do_not_matter(tmp_path):
+    kw = dict(runs=2, steps=8, strategies="uncertainty-d,posterior-d,random", figures=False)
+    a = compare("paper-2016", out=tmp_path / "a", seed=7, jobs=1, **kw)
+    b = compare("paper-2016", out=tmp_path / "b", seed=7, jobs=2, **kw)
+    c = compare("paper-2016", out=tmp_path / "c", seed=8, jobs=1, **kw)
+    assert a.csv_path.read_bytes() == b.csv_path.read_bytes()
+    assert a.csv_path.read_bytes() != c.csv_path.read_bytes()
+
+
+def test_strategies_share_the_noise_stream_of_a_run():
+    scn = load_scenario("paper-2016")
+    a = simulate_run(RunSpec(scn, "straight", "implicit", 0, 3, 5))
+    b = simulate_run(RunSpec(scn, "circle", "implicit", 0, 3, 5))
+    # the first commanded heading is the same (perpendicular to the same first bearing)
+    # and the same motion draw moves both robots to the same first position
+    col = COLUMNS.index
+    assert a.rows[0][col("heading")] == b.rows[0][col("heading")]
+    assert a.rows[0][col("robot_x")] == b.rows[0][col("robot_x")]
+    assert a.rows[1][col("robot_x")] != b.rows[1][col("robot_x")]
+
+
+def test_crlb_two_bearings_hand_computed():
+    sigma = 0.1
+    # source (0, 1); from (0, 0): d = (0, 1), g = [-1, 0]; from (2, 1): d = (-2, 0), rho^2 = 4,
+    # g = [0, -2] / 4 = [0, -0.5]. J = diag(1, 0.25) / sigma^2, J^-1 = diag(1, 4) sigma^2,
+    # sqrt(tr J^-1) = sigma sqrt(5).
+    assert crlb_of_path((0.0, 1.0), [(0.0, 0.0), (2.0, 1.0)], sigma) == pytest.approx(sigma * math.sqrt(5.0), rel=1e-12)
+    # one bearing (or two collinear ones) does not fix the range: unbounded
+    assert crlb_of_path((0.0, 1.0), [(0.0, 0.0)], sigma) == math.inf
+    assert crlb_of_path((0.0, 1.0), [(0.0, 0.0), (0.0, -1.0)], sigma) == math.inf
+    assert crlb_sqrt_trace(np.zeros((2, 2))) == math.inf
+
+
+def test_csv_crlb_matches_the_true_path():
+    scn = load_scenario("paper-2016")
+    res = simulate_run(RunSpec(scn, "uncertainty-d", "graph", 0, 0, 6))
+    col = COLUMNS.index
+    path = [scn.start] + [(r[col("robot_x")], r[col("robot_y")]) for r in res.rows]
+    for k, r in enumerate(res.rows, start=1):
+        assert r[col("crlb")] == pytest.approx(crlb_of_path(scn.source, path[:k + 1], scn.bearing_std), rel=1e-9)
+
+
+def test_true_path_follows_commands_without_motion_noise():
+    scn = load_scenario("paper-2016").with_(step_rel_bound=0.0, heading_bound_deg=0.0)
+    res = simulate_run(RunSpec(scn, "identification-d", "implicit", 0, 0, 12))
+    col = COLUMNS.index
+    u = np.array(scn.start)
+    for r in res.rows:
+        u = u + scn.step * np.array([math.cos(r[col("heading")]), math.sin(r[col("heading")])])
+        assert (r[col("robot_x")], r[col("robot_y")]) == pytest.approx(tuple(u), abs=1e-12)
+
+
+def test_no_guard_never_warms_up():
+    scn = load_scenario("paper-2016")
+    col = COLUMNS.index
+    on = simulate_run(RunSpec(scn, "uncertainty-d", "implicit", 0, 0, 12, guard=True))
+    off = simulate_run(RunSpec(scn, "uncertainty-d", "implicit", 0, 0, 12, guard=False))
+    assert "warmup" in {r[col("mode")] for r in on.rows}
+    assert "warmup" not in {r[col("mode")] for r in off.rows}
+
+
+def test_bootstrap_ci_is_seeded_and_brackets_the_statistic():
+    x = np.random.default_rng(0).normal(size=200)
+    a = bootstrap_ci(x, np.median, np.random.default_rng(5))
+    b = bootstrap_ci(x, np.median, np.random.default_rng(5))
+    assert a == b
+    assert a[0] < np.median(x) < a[1]
+    assert a[1] - a[0] < 0.5
+
+
+def test_unknown_strategy_is_one_line_error_exit_1(tmp_path, capsys):
+    out = tmp_path / "never"
+    code = cli_main(["compare", "--strategies", "uncertainty-d,bogus", "--runs", "1", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert len(err.strip().splitlines()) == 1
+    assert "unknown strategy" in err and "bogus" in err
+    assert not out.exists()
+
+
+def test_bad_arguments_raise_config_error(tmp_path):
+    with pytest.raises(ConfigError):
+        parse_strategies("uncertainty-d,uncertainty-d")
+    with pytest.raises(ConfigError):
+        compare("paper-2016", runs=0, out=tmp_path)
+    with pytest.raises(ConfigError):
+        compare("paper-2016", runs=1, estimator="kalman", out=tmp_path)
+
+
+def test_an_estimator_exception_is_recorded_not_fatal(monkeypatch):
+    import robustloc.sim.compare_run as compare_run
+    from robustloc.graphs.estimator import make_estimator
+
+    class Exploding:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def update(self):
+            if self.inner.step >= 3:
+                raise IndexError("Requested variable 'x1' is not in this VectorValues.")
+            return self.inner.update()
+
+    monkeypatch.setattr(compare_run, "make_estimator", lambda kind, cfg: Exploding(make_estimator(kind, cfg)))
+    res = simulate_run(RunSpec(load_scenario("paper-2016"), "circle", "graph", 0, 0, 8))
+    col = COLUMNS.index
+    assert len(res.rows) == 8                      # the run drives on blind to the end
+    assert res.crash.startswith("step 3: IndexError")
+    assert all(math.isnan(r[col("error")]) and r[col("mode")] == "estimator-crash" for r in res.rows[3:])
