@@ -51,6 +51,10 @@ SOURCE_KEY = gtsam.symbol("s", 0)
 #: archived bearings enter as one-row unary source factors; every ARCHIVE_CHUNK of them are
 #: merged into the one 2-row linear archive factor (see GraphEstimator._linear_chunk)
 ARCHIVE_CHUNK = 16
+#: a pose keeps at most this many bearings as window factors; more (a goniometer
+#: streaming while the robot stands) go straight to the archive, with the pose fixed at
+#: its estimate, so the window's size does not grow with the bearing rate
+MAX_WINDOW_BEARINGS_PER_POSE = 4
 _VEHICLE_SHIFT = 32
 
 
@@ -127,7 +131,7 @@ class EstimatorConfig:
         return self.heading_std if self.heading_std is not None else max(self.motion.heading_std, 1e-6)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class BearingRecord:
     """One accepted bearing: ``azimuth`` in its ``frame``; ``world_azimuth`` at acceptance."""
 
@@ -186,6 +190,43 @@ class _Rows:
         return self._a[:self._n]
 
 
+class BearingLog:
+    """Every accepted bearing, stored compactly as rows (vehicle, pose index, azimuth,
+    body?, sigma): 40 bytes a bearing instead of a Python object, so a service taking
+    thousands of bearings a second for hours keeps a bounded per-bearing cost. Indexing
+    and iteration give :class:`BearingRecord` objects built on demand."""
+
+    def __init__(self) -> None:
+        self._rows: _Rows | None = None
+
+    def append(self, rec: BearingRecord) -> None:
+        row = (rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if rec.frame == "body" else 0.0, rec.sigma)
+        if self._rows is None:
+            self._rows = _Rows(np.array(row, dtype=float))
+        else:
+            self._rows.append(row)
+
+    @property
+    def array(self) -> np.ndarray:
+        """(K, 5) rows: vehicle, pose index, azimuth (rad), 1.0 if body frame, sigma (rad)."""
+        return self._rows.array if self._rows is not None else np.zeros((0, 5))
+
+    def __len__(self) -> int:
+        return 0 if self._rows is None else len(self._rows)
+
+    @staticmethod
+    def _record(row) -> BearingRecord:
+        return BearingRecord(int(row[0]), int(row[1]), float(row[2]), "body" if row[3] > 0 else "world", float(row[4]))
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self._record(r) for r in self.array[k]]
+        return self._record(self.array[k])
+
+    def __iter__(self):
+        return (self._record(r) for r in self.array)
+
+
 class _VehicleTrack:
     def __init__(self, start: np.ndarray) -> None:
         self.poses = _Rows(start)       # latest estimate of each pose (x, y, theta)
@@ -203,9 +244,8 @@ class _EstimatorBase:
     def __init__(self, config: EstimatorConfig | None = None) -> None:
         self.config = config or EstimatorConfig()
         self.tracks: dict[int, _VehicleTrack] = {}
-        self.bearings: list[BearingRecord] = []
+        self.bearings = BearingLog()
         self.step = 0
-        self._b_vehicle: _Rows | None = None   # per bearing: vehicle, pose index, azimuth, body?
         self._update_marks: list[int] = []     # number of bearings at each update()
         self._ba_pos: np.ndarray | None = None  # bearing_arrays cache
         self._ba_m: np.ndarray | None = None
@@ -269,16 +309,12 @@ class _EstimatorBase:
         if not isinstance(k, int) or not 0 <= k <= tr.last:
             raise InputError(f"pose index {pose_index!r} out of range for vehicle {vehicle} (0..{tr.last})")
         rec = BearingRecord(vehicle, k, a, frame, s)
-        if any(b.vehicle == vehicle and b.pose_index == k and b.azimuth == a and b.frame == frame
-               for b in self.bearings[-64:]):
+        recent = self.bearings.array[-64:]
+        body = 1.0 if frame == "body" else 0.0
+        if np.any((recent[:, 0] == vehicle) & (recent[:, 1] == k) & (recent[:, 2] == a) & (recent[:, 3] == body)):
             raise InputError(f"duplicate bearing {a:.6f} rad at pose {k} of vehicle {vehicle}")
         self._on_bearing(rec)
         self.bearings.append(rec)
-        row = (vehicle, k, a, 1.0 if frame == "body" else 0.0)
-        if self._b_vehicle is None:
-            self._b_vehicle = _Rows(np.array(row))
-        else:
-            self._b_vehicle.append(row)
         return rec
 
     # -- helpers -------------------------------------------------------------------------
@@ -307,7 +343,7 @@ class _EstimatorBase:
             if self._ba_pos is not None:
                 pos[:self._ba_n], m[:self._ba_n] = self._ba_pos[:self._ba_n], self._ba_m[:self._ba_n]
             self._ba_pos, self._ba_m = pos, m
-        rows = self._b_vehicle.array[start:n]
+        rows = self.bearings.array[start:n]
         veh, idx, az, body = rows[:, 0].astype(int), rows[:, 1].astype(int), rows[:, 2], rows[:, 3] > 0
         poses = np.empty((len(rows), 3))
         for v, tr in self.tracks.items():
@@ -325,7 +361,21 @@ class _EstimatorBase:
         return self._track(vehicle).poses[-1].copy()
 
     def observability(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:
-        """Pseudo-linear estimate, its first-order covariance, and "" or why it is not usable."""
+        """Pseudo-linear estimate, its first-order covariance, and "" or why it is not usable.
+
+        O(K); while no pose was added, the answer is reused until the bearings grow by
+        more than 10 % (bearings from the same poses add no baseline), so a goniometer
+        streaming at a standstill does not cost O(K) per update.
+        """
+        key = (sum(len(tr.poses) for tr in self.tracks.values()), len(self.bearings))
+        cached = getattr(self, "_obs_cache", None)
+        if cached is not None and cached[0][0] == key[0] and key[1] <= 1.1 * cached[0][1] + 1:
+            return cached[1]
+        result = self._observability()
+        self._obs_cache = (key, result)
+        return result
+
+    def _observability(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:
         u, m = self.bearing_arrays()
         if len(m) < 2:
             return None, None, f"need two bearings, have {len(m)}"
@@ -342,7 +392,7 @@ class _EstimatorBase:
         ahead = np.sum((x - u) * np.stack([np.cos(m), np.sin(m)], axis=1), axis=1) > 0
         if ahead.mean() < 0.5:
             return x, None, "estimate lies behind the bearings"
-        sigmas = np.array([b.sigma for b in self.bearings])
+        sigmas = self.bearings.array[:, 4]
         cov = uncertainty_covariance(x, u, m, self.config.motion, float(np.sqrt(np.mean(sigmas**2))))
         rng = float(np.linalg.norm(x - u[-1]))
         rel = math.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0)) / max(rng, 1e-12)
@@ -370,10 +420,10 @@ class PseudoLinearEstimator(_EstimatorBase):
         t0 = time.perf_counter()
         self.step += 1
         self._update_marks.append(len(self.bearings))
-        x, cov, reason = self.observability()
+        x, cov, reason = self._observability()   # never cached: this *is* the estimate
         if x is not None and cov is None:
             u, m = self.bearing_arrays()
-            sig = float(np.sqrt(np.mean([b.sigma**2 for b in self.bearings])))
+            sig = float(np.sqrt(np.mean(self.bearings.array[:, 4] ** 2)))
             cov = uncertainty_covariance(x, u, m, self.config.motion, sig)
         poses = {v: tuple(float(c) for c in tr.poses[-1]) for v, tr in self.tracks.items()}
         return EstimateSnapshot(self.step, x, cov, poses, reason == "", reason, len(self.bearings),
@@ -416,14 +466,15 @@ class GraphEstimator(_EstimatorBase):
         self._tick = 0.0
         self._pending: list[tuple[object, tuple]] = []   # (factor, tag) not yet committed
         self._values = gtsam.Values()                    # pending initial values
-        self._pending_bearings: list[BearingRecord] = []  # before the source enters
+        self._pending_from: int | None = 0                # before the source enters: bearings[0:] wait
+        self._pending_on: dict[int, int] = {}             # pose key -> pending window bearings
         self._entered = False
         self._pose_tick: dict[int, float] = {}            # keys in the window -> insertion tick
         self._window: dict[int, list[tuple[BearingRecord, int]]] = {}  # pose key -> (rec, factor index)
         self._archive_new: list[tuple[np.ndarray, float, float]] = []   # (u, m, sigma) to add
         self._singles: list[tuple[np.ndarray, float, float, int]] = []  # committed, with factor index
         # merged archive: (data [(u, m, sigma)], s0 (2,), factor index), one linear factor
-        self._chunk: tuple[list, np.ndarray, int] | None = None
+        self._chunk: tuple[np.ndarray, np.ndarray, int] | None = None   # data rows (u_x, u_y, m, sigma)
         self._source: np.ndarray | None = None
         self._source_cov: np.ndarray | None = None
         self.last_failure = ""
@@ -461,11 +512,12 @@ class GraphEstimator(_EstimatorBase):
 
     def _on_bearing(self, rec: BearingRecord) -> None:
         if not self._entered:
-            self._pending_bearings.append(rec)
-            return
+            return   # waits in the log (bearings[_pending_from:]) until the source enters
         key = pose_key(rec.vehicle, rec.pose_index)
-        if self._stays_in_window(key, self._tick + 1.0):
+        in_window = len(self._window.get(key, ())) + self._pending_on.get(key, 0)
+        if self._stays_in_window(key, self._tick + 1.0) and in_window < MAX_WINDOW_BEARINGS_PER_POSE:
             self._pending.append((self._bearing_factor(rec), ("bearing", rec)))
+            self._pending_on[key] = self._pending_on.get(key, 0) + 1
         else:  # its pose already left the window: straight into the archive
             self._archive_record(rec, None)
 
@@ -530,7 +582,7 @@ class GraphEstimator(_EstimatorBase):
         return gtsam.CustomFactor(noise, [SOURCE_KEY], error)
 
     @staticmethod
-    def _linear_chunk(data: list, s0: np.ndarray) -> gtsam.LinearContainerFactor:
+    def _linear_chunk(data: np.ndarray, s0: np.ndarray) -> gtsam.LinearContainerFactor:
         """All merged archived bearings ``data`` linearised at the source value ``s0``: the
         thin QR of the whitened K-row Jacobian ``J = Q R`` gives the 2-row Gaussian
         ``|R d + Q^T r|^2`` with the same normal equations; as a ``LinearContainerFactor``
@@ -538,9 +590,7 @@ class GraphEstimator(_EstimatorBase):
         numpy) at the current estimate when singles are merged in (every ARCHIVE_CHUNK
         archived bearings) and whenever the source has moved more than the
         relinearisation threshold from ``s0``, so it is never stale by more than that."""
-        u = np.array([d[0] for d in data])
-        m = np.array([d[1] for d in data])
-        sig = np.array([d[2] for d in data])
+        u, m, sig = data[:, :2], data[:, 2], data[:, 3]
         d = s0 - u
         e = np.arctan2(d[:, 1], d[:, 0]) - m
         e = (e - 2.0 * np.pi * np.floor((e + np.pi) / (2.0 * np.pi))) / sig
@@ -612,7 +662,7 @@ class GraphEstimator(_EstimatorBase):
                 sigma = self.config.source_prior_scale * max(rho, 1e-9)
                 graph.add(gtsam.PriorFactorPoint2(SOURCE_KEY, x0, gtsam.noiseModel.Isotropic.Sigma(2, sigma)))
                 tags.append(("source-prior",))
-            for rec in self._pending_bearings:
+            for rec in self.bearings[self._pending_from or 0:]:
                 key = pose_key(rec.vehicle, rec.pose_index)
                 if self._stays_in_window(key, self._tick):
                     graph.add(self._bearing_factor(rec))
@@ -632,19 +682,21 @@ class GraphEstimator(_EstimatorBase):
             # and chunks whose linearisation point is stale are rebuilt (one removal each
             # time, so the source's Python factors are relinearised rarely, not every update)
             s_now = self._source if self._source is not None else np.asarray(initial, dtype=float)
-            merging = len(self._singles) >= ARCHIVE_CHUNK
+            merging = len(self._singles) + len(self._archive_new) >= ARCHIVE_CHUNK
             stale = self._chunk is not None and np.hypot(*(self._chunk[1] - s_now)) > self.config.relinearize_threshold
             if merging or stale:
-                data = self._chunk[0] if self._chunk is not None else []
+                data = self._chunk[0] if self._chunk is not None else np.zeros((0, 4))
                 if merging:
                     merged = len(self._singles)
                     removals.extend(sg[3] for sg in self._singles)
-                    data = data + [sg[:3] for sg in self._singles]
+                    rows = [(sg[0][0], sg[0][1], sg[1], sg[2]) for sg in self._singles]
+                    rows += [(a[0][0], a[0][1], a[1], a[2]) for a in self._archive_new]
+                    data = np.vstack([data, np.array(rows)])
                 if self._chunk is not None:
                     removals.append(self._chunk[2])
                 graph.add(self._linear_chunk(data, s_now))
                 tags.append(("chunk", data, s_now.copy()))
-            for data in self._archive_new:
+            for data in ([] if merging else self._archive_new):
                 graph.add(self._archive_factor([data], summarised=False))
                 tags.append(("single", data))
         try:
@@ -673,10 +725,11 @@ class GraphEstimator(_EstimatorBase):
             self._singles = self._singles[merged:]
         self._singles.extend(new_singles)
         self._archive_new = []
+        self._pending_on = {}
         self._pending, self._values = [], gtsam.Values()
         if entering:
             self._entered = True
-            self._pending_bearings = []
+            self._pending_from = None
         self._refresh_estimates()
         if self._entered:
             self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
@@ -696,9 +749,10 @@ class GraphEstimator(_EstimatorBase):
         self._pending, self._values = [], gtsam.Values()
         self._window, self._pose_tick = {}, {}
         self._archive_new, self._singles, self._chunk = [], [], None
+        self._pending_on = {}
         self._entered = False
         self._source = self._source_cov = None
-        self._pending_bearings = list(self.bearings)
+        self._pending_from = 0
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         lo = max(0, int(self.config.lag) - 2)

@@ -1,0 +1,154 @@
+"""Ingest rate: bearings published as fast as one publisher can, for ``--seconds``.
+
+    python benchmarks/ingest.py [--seconds 20] [--vehicles 1] [--rate 0]
+
+The service runs in this process (its own Zenoh session, listening on a free loopback
+port, a real SQLite journal in a temp folder); a second session (connected over
+``tcp/127.0.0.1``) plays the vehicles: heartbeat (GUIDED, armed), one
+LOCAL_POSITION_NED far enough ahead in time, then valid bearings as fast as one
+publisher (congestion control BLOCK, so Zenoh applies back-pressure instead of
+dropping) can put them. The mission is paused so the vehicles stay put: every bearing
+lands on the current pose, a stationary goniometer streaming at full rate.
+
+Reports accepted bearings per second (published, accepted and journaled counts must be
+equal: zero loss of valid samples), RSS growth of the process over the run, and, last,
+one JSON line ``{"accepted_per_s", "published", "accepted", "journaled", "lost",
+"rss_growth_mb", ...}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import resource
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from robustloc.bridges import keys
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.bridges.messages import Bearing
+from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.service.journal import Journal
+
+SIGMA = math.radians(10.0) / math.sqrt(3.0)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--vehicles", type=int, default=1)
+    ap.add_argument("--rate", type=float, default=0.0, help="bearings/s per vehicle; 0 = as fast as possible")
+    args = ap.parse_args()
+    vehicles = tuple(range(1, args.vehicles + 1))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    tmp = Path(tempfile.mkdtemp(prefix="robustloc-ingest-"))
+    journal = tmp / "journal.db"
+    a = open_session(ZenohSettings(listen=(endpoint,)))
+    b = open_session(ZenohSettings(connect=(endpoint,)))
+    config = ServiceConfig(vehicles=vehicles, journal=str(journal), autostart=False, max_steps=0)
+    links = [MavlinkLink(b, v, side="vehicle", source_system=v, source_component=1) for v in vehicles]
+    pubs = [b.declare_publisher(keys.bearing("robustloc", v), congestion_control=zenoh.CongestionControl.BLOCK,
+                                reliability=zenoh.Reliability.RELIABLE) for v in vehicles]
+    stop = threading.Event()
+
+    def heartbeats():
+        while not stop.is_set():
+            for link in links:
+                link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
+            stop.wait(0.5)
+
+    published = 0
+    with Service(config, session=a) as svc:
+        hb = threading.Thread(target=heartbeats, daemon=True)
+        hb.start()
+        for i, link in enumerate(links):
+            # position at t = 1e6 s: every bearing (t < 1e6) has its pose already
+            link.send(link.mav.local_position_ned_encode(1_000_000_000, 0.1 * i, -0.5, 0, 0, 0, 0))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not all(vs.registered for vs in svc.core.vehicles.values()):
+            time.sleep(0.01)
+        rss0 = rss_mb()
+        t0 = time.perf_counter()
+        end = t0 + args.seconds
+        seq = 0
+        while time.perf_counter() < end:
+            seq += 1
+            if args.rate > 0:
+                lag = t0 + seq / args.rate - time.perf_counter()
+                if lag > 0:
+                    time.sleep(lag)
+            for v, pub in zip(vehicles, pubs):
+                pub.put(Bearing(vehicle=v, time=1.0 + 1e-4 * seq, azimuth=1.0 + 1e-6 * seq, frame="world",
+                                sigma=SIGMA, seq=seq).to_bytes())
+                published += 1
+        t_pub = time.perf_counter() - t0
+        # drain: wait until the service has accepted everything or stops making progress
+        last, still = -1, time.monotonic()
+        while True:
+            acc = svc.core.counters.get("bearing.accepted", 0)
+            if acc >= published:
+                break
+            if acc != last:
+                last, still = acc, time.monotonic()
+            elif time.monotonic() - still > 5.0:
+                break
+            time.sleep(0.02)
+        t_all = time.perf_counter() - t0
+        rss1 = rss_mb()
+        accepted = svc.core.counters.get("bearing.accepted", 0)
+        rejected = sum(v for k, v in svc.core.counters.items() if k.startswith("rejected."))
+        dropped = svc.dropped
+        updates = svc.core.counters.get("updates", 0)
+        reasons = sorted({r["reason"] for r in svc.core.rejections})[:5]
+        stop.set()
+        hb.join(2)
+    for link in links:
+        link.close()
+    for p in pubs:
+        p.undeclare()
+    b.close()
+    a.close()
+    with Journal(journal) as j:
+        journaled = j.count("bearing")
+    lost = published - journaled
+    rate = accepted / t_all
+    print(f"machine: {platform.machine()} python {platform.python_version()}; {len(vehicles)} vehicle(s), "
+          f"{args.seconds:g} s of publishing")
+    print(f"published {published} in {t_pub:.1f} s ({published / t_pub:.0f}/s); accepted {accepted} in {t_all:.1f} s "
+          f"-> {rate:.0f} bearings/s; journaled {journaled}; rejected {rejected}; dropped {dropped}; "
+          f"estimator updates {updates} ({accepted / max(updates, 1):.0f} bearings per update)")
+    for r in reasons:
+        print(f"  rejected: {r}")
+    print(f"RSS {rss0:.1f} MB -> {rss1:.1f} MB (+{rss1 - rss0:.1f} MB, "
+          f"{1e6 * (rss1 - rss0) / max(accepted, 1):.0f} bytes per accepted bearing)")
+    print(json.dumps({"accepted_per_s": round(rate, 1), "published": published, "accepted": accepted,
+                      "journaled": journaled, "lost": lost, "dropped": dropped, "rejected": rejected,
+                      "rss_growth_mb": round(rss1 - rss0, 2), "updates": updates, "seconds": args.seconds,
+                      "rate": args.rate or "max"}))
+
+
+if __name__ == "__main__":
+    main()
