@@ -122,7 +122,7 @@ def run(steps: int, rate: float, warmup: int) -> dict:
     b = open_session(ZenohSettings(connect=(endpoint,)))
     tmp = Path(tempfile.mkdtemp(prefix="robustloc-loop-"))
     config = ServiceConfig(journal=str(tmp / "journal.db"), max_steps=0, criterion="posterior-d")
-    lat, comp, plan, upd = [], [], [], []
+    lat, comp, plan, upd, jrn = [], [], [], [], []
     vehicle = FakeVehicle(b)
     try:
         with Service(config, session=a) as svc:
@@ -139,6 +139,7 @@ def run(steps: int, rate: float, warmup: int) -> dict:
                     tm = dict(svc.core.timings)
                     upd.append(tm.get("update_ms", math.nan))
                     plan.append(tm.get("plan_ms", math.nan))
+                    jrn.append(tm.get("journal_ms", math.nan))
                     comp.append(upd[-1] + plan[-1])
                 time.sleep(max(0.0, t_next - time.perf_counter()))
             bearings = svc.core.state()["estimate"]["bearings"]
@@ -148,9 +149,10 @@ def run(steps: int, rate: float, warmup: int) -> dict:
         vehicle.close()
         b.close()
         a.close()
-    lat, comp, plan, upd = map(np.array, (lat, comp, plan, upd))
+    lat, comp, plan, upd, jrn = map(np.array, (lat, comp, plan, upd, jrn))
     p = lambda v, q: float(np.percentile(v, q))  # noqa: E731
-    return {"lat": lat, "ping": ping, "comp": comp, "plan": plan, "upd": upd, "bearings": bearings, "p": p}
+    return {"lat": lat, "ping": ping, "comp": comp, "plan": plan, "upd": upd, "jrn": jrn, "bearings": bearings,
+            "p": p}
 
 
 def main() -> None:
@@ -166,14 +168,16 @@ def main() -> None:
     print(f"{'':<28}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}")
     for name, v in (("loop (bearing -> target)", r["lat"]), ("zenoh ping/pong", r["ping"]),
                     ("service: estimator update", r["upd"]), ("service: planning", r["plan"]),
-                    ("service: update + plan", r["comp"])):
+                    ("service: update + plan", r["comp"]),
+                    ("service: journal commit", r["jrn"])):
         print(f"{name:<28}{p(v, 50):>9.3f}{p(v, 99):>9.3f}{v.max():>9.3f}")
     overhead = p(r["lat"], 50) - p(r["ping"], 50) - p(r["comp"], 50)
     print(f"overhead beyond ping + update + plan at p50: {overhead:.3f} ms")
     print(json.dumps({"loop_p50_ms": round(p(r["lat"], 50), 3), "loop_p99_ms": round(p(r["lat"], 99), 3),
                       "loop_max_ms": round(float(r["lat"].max()), 3), "ping_p50_ms": round(p(r["ping"], 50), 3),
                       "overhead_p50_ms": round(overhead, 3), "plan_p50_ms": round(p(r["plan"], 50), 3),
-                      "update_p50_ms": round(p(r["upd"], 50), 3), "steps": args.steps, "rate_hz": args.rate}))
+                      "update_p50_ms": round(p(r["upd"], 50), 3), "journal_p50_ms": round(p(r["jrn"], 50), 3),
+                      "steps": args.steps, "rate_hz": args.rate}))
 
 
 if __name__ == "__main__":

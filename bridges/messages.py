@@ -24,6 +24,8 @@ from robustloc.errors import WireError
 SCHEMA_VERSION = 1
 
 BEARING_FRAMES = ("world", "body")
+MAX_AZIMUTH = 100.0   # rad: |azimuth| accepted before wrapping
+MIN_SIGMA = 1e-9      # rad: floor of a claimed precision (the SITL's noise-free floor, sim.sensors)
 
 
 class MessageError(WireError):
@@ -175,15 +177,20 @@ class Bearing(_Message):
         if not 0 <= self.vehicle <= 255:
             raise _fail(kind, "vehicle", f"must be a MAVLink system id 0..255, got {self.vehicle}")
         object.__setattr__(self, "time", _float(self.time, kind, "time"))
-        object.__setattr__(self, "azimuth", wrap_angle(_float(self.azimuth, kind, "azimuth")))
+        azimuth = _float(self.azimuth, kind, "azimuth")
+        if abs(azimuth) > MAX_AZIMUTH:   # a sensor reports a wrapped angle; 1e300 rad is noise
+            raise _fail(kind, "azimuth", f"must be within +-{MAX_AZIMUTH:g} rad, got {azimuth:g}")
+        object.__setattr__(self, "azimuth", wrap_angle(azimuth))
         if self.frame not in BEARING_FRAMES:
             raise _fail(kind, "frame", f"must be one of {BEARING_FRAMES}, got {self.frame!r}")
         sigma = _float(self.sigma, kind, "sigma")
-        if sigma <= 0.0:
-            raise _fail(kind, "sigma", f"must be > 0 rad, got {sigma}")
+        if not MIN_SIGMA <= sigma <= math.pi:
+            raise _fail(kind, "sigma", f"must be in [{MIN_SIGMA:g}, pi] rad, got {sigma:g}")
         object.__setattr__(self, "sigma", sigma)
         object.__setattr__(self, "sensor", _str(self.sensor, kind, "sensor"))
         object.__setattr__(self, "seq", _int(self.seq, kind, "seq"))
+        if not 0 <= self.seq < 2**63:
+            raise _fail(kind, "seq", f"must be in 0..2**63-1, got {self.seq}")
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -649,6 +649,12 @@ class GraphEstimator(_EstimatorBase):
         tags: list[tuple] = []
         removals: list[int] = []
         stamps: dict[int, float] = {k: self._tick for k in self._values.keys()}
+        # each vehicle's latest pose stays in the window while it is the latest (a vehicle
+        # standing still while others move must not have its current pose marginalised)
+        latest = [pose_key(v, tr.last) for v, tr in self.tracks.items()]
+        for key in latest:
+            if key in self._pose_tick:
+                stamps[key] = self._tick
         values = gtsam.Values(self._values)
         for f, tag in self._pending:
             if f is not None:
@@ -710,6 +716,9 @@ class GraphEstimator(_EstimatorBase):
             first = msg.strip().splitlines()[0] if msg.strip() else type(exc).__name__
             raise EstimationError(f"GTSAM: {first}" + (f" (near {var})" if var else ""), variable=var) from exc
         # bookkeeping only after GTSAM accepted the update
+        for key in latest:
+            if key in self._pose_tick:
+                self._pose_tick[key] = self._tick
         new_singles: list = []
         for k in self._values.keys():
             self._pose_tick[k] = self._tick
@@ -769,7 +778,21 @@ class GraphEstimator(_EstimatorBase):
                                           c.odometry_heading_std))
                 values.insert(pose_key(v, k), gtsam.Pose2(*tr.poses[k]))
         stamps = {k: self._tick for k in values.keys()}
-        self._smoother.update(graph, values, stamps)
+        try:
+            self._smoother.update(graph, values, stamps)
+        except RuntimeError as exc:  # the odometry alone is ill-posed: keep only the latest poses
+            log.warning("rebuilding the window failed (%s); restarting from each vehicle's latest pose",
+                        str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            self._smoother = self._new_smoother()
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            for v, tr in self.tracks.items():
+                key = pose_key(v, tr.last)
+                noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.start_position_std, c.start_position_std,
+                                                                    c.start_heading_std]))
+                graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(*tr.poses[tr.last]), noise))
+                values.insert(key, gtsam.Pose2(*tr.poses[tr.last]))
+            stamps = {k: self._tick for k in values.keys()}
+            self._smoother.update(graph, values, stamps)
         for k in values.keys():
             self._pose_tick[k] = self._tick
         self._refresh_estimates(full=True)

@@ -23,6 +23,10 @@ from robustloc.errors import InputError
 from robustloc.graphs.models import MotionNoise, wrap_angle
 
 
+#: least standard deviation of an odometry factor's components (m, m, rad)
+ODOMETRY_STD_FLOOR = 1e-6
+
+
 def _wrap(a: float) -> float:
     return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
 
@@ -112,9 +116,9 @@ def odometry_factor(key_a: int, key_b: int, displacement, heading: float, motion
     if r < min_step:
         raise InputError(f"zero-length odometry step ({r:.3g} m < {min_step:.3g} m): no motion to add")
     cov = odometry_covariance(motion, d, heading_std)
-    # a perfect motion model (zero noise) still needs an invertible covariance
-    floor = (1e-9 * max(r, 1e-6)) ** 2
-    cov[np.diag_indices(3)] = np.maximum(np.diag(cov), floor)
+    # a perfect motion model or a sub-micron step still needs a covariance GTSAM can
+    # factor next to bearings: at least 1 um and 1 urad standard deviation
+    cov[np.diag_indices(3)] = np.maximum(np.diag(cov), ODOMETRY_STD_FLOOR**2)
     noise = gtsam.noiseModel.Gaussian.Covariance(cov)
     h = float(wrap_angle(heading))
 

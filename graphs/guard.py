@@ -40,7 +40,7 @@ class TrapGuard:
     enabled: bool = True
     warmup_steps: int = 10
     min_spread_deg: float = 10.0
-    max_relative_sigma: float = 0.2
+    max_relative_sigma: float = 0.5
     warmup_criterion: str = "identification-d"
     los_exclusion_deg: float = 20.0
     standoff_sigmas: float = 3.0

@@ -21,23 +21,17 @@ COMMAND_MODULES = (
     "robustloc.sim.cli",       # sim
     "robustloc.sim.compare",   # compare
     "robustloc.bridges.cli",   # bridge udp, bridge vision
-    "robustloc.graphs.cli",    # plan (planner on a scenario, no I/O)
 )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="robustloc", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="robustloc", description="robustloc: active bearing-only source "
+                                     "localisation (GTSAM graph, optimal-design planner, MAVLink over Zenoh)")
     parser.add_argument("--version", action="version", version=f"robustloc {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:  # a real missing dependency inside the module: say so
-                raise
-            continue
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 

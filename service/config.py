@@ -59,6 +59,7 @@ class ServiceConfig:
     heartbeat_timeout: float = 3.0          # s without vehicle heartbeat -> stop commanding
     command_retry: float = 1.0              # s between GUIDED/arm retries
     reorder_window: float = 1.0             # s: older bearings within it are inserted in order
+    sigma_floor: float = -1.0               # rad: least bearing std used; -1 = the scenario's; 0 = trust the sensor
     journal: str = "robustloc-journal.db"   # SQLite journal (WAL, synchronous=FULL)
     system_id: int = 255                    # our MAVLink system id (ArduPilot SYSID_MYGCS default)
     component_id: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
@@ -156,6 +157,8 @@ def _validate(c: ServiceConfig) -> None:
     for name in ("max_steps", "max_resends"):
         if getattr(c, name) < 0:
             raise ConfigError(f"{name} must be >= 0, got {getattr(c, name)}")
+    if not math.isfinite(c.sigma_floor) or not (c.sigma_floor == -1.0 or 0.0 <= c.sigma_floor < math.pi):
+        raise ConfigError(f"sigma_floor must be -1 (the scenario's bearing std) or in [0, pi) rad, got {c.sigma_floor}")
     nonneg = ("step", "covariance_budget", "arrival_tolerance", "reorder_window")
     positive = ("arrival_timeout", "bearing_timeout", "heartbeat_timeout", "command_retry")
     for name in nonneg + positive:

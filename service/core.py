@@ -29,6 +29,7 @@ that it is rejected with a counted reason.
 from __future__ import annotations
 
 import bisect
+import json
 import logging
 import math
 import time
@@ -58,6 +59,11 @@ MISSION_STATES = ("idle", "running", "paused", "stopped", "completed")
 MAX_REJECTIONS = 50
 FUTURE_TOLERANCE = 5.0  # s a bearing may lead the vehicle's newest telemetry before it is refused
 HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
+MAX_EARLY = 256         # bearings kept per vehicle before its first position
+MIN_MOVE = 1e-3         # fraction of a step below which telemetry jitter is not a move (no odometry)
+MAX_PAYLOAD = 64 * 1024  # bytes of a bearing or request payload; larger ones are refused unparsed
+MAX_COORDINATE = 1e7    # m: |x|, |y| of LOCAL_POSITION_NED beyond this are implausible (Earth ~6.4e6 m)
+MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (while the link is up)
 
 
 class Outputs(Protocol):
@@ -131,19 +137,34 @@ class VehicleState:
     steps: int = 0
     last_bearing_time: float = -math.inf
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
-    accepted: set = field(default_factory=set)      # (time, azimuth) keys, duplicate check
+    plan_time: float | None = None   # vehicle time of a target restored from the journal
+    early: list = field(default_factory=list)   # Bearings received before the first position
+    resume_pending: bool = False     # restored target: resume on the first telemetry sample
+    accepted: dict = field(default_factory=dict)    # (time, azimuth) -> time, duplicate check
+    _prune_at: int = 4096
+    #   (pruned to the reorder window: anything older is refused as out of order anyway)
+
+    def remember(self, key: tuple, t: float, window: float) -> None:
+        """Record an accepted bearing's key; forget those older than the reorder window."""
+        self.accepted[key] = t
+        if len(self.accepted) > self._prune_at:
+            horizon = max(self.last_bearing_time, t) - window - 1e-6
+            self.accepted = {k: v for k, v in self.accepted.items() if v >= horizon}
+            self._prune_at = max(4096, 2 * len(self.accepted))   # amortised O(1)
 
     @property
     def telemetry_time(self) -> float:
         return self.telemetry[-1][0] if self.telemetry else -math.inf
 
     def belief_at(self, t: float) -> tuple[float, float] | None:
-        """Believed (x, y) at vehicle time t: the newest telemetry sample at or before t."""
+        """Believed (x, y) at vehicle time t: the newest telemetry sample at or before t
+        (scanned from the newest end: bearings are nearly always recent, so O(1))."""
         if not self.telemetry:
             return None
-        times = [s[0] for s in self.telemetry]
-        i = bisect.bisect_right(times, t + 1e-9) - 1
-        s = self.telemetry[max(i, 0)]
+        for s in reversed(self.telemetry):
+            if s[0] <= t + 1e-9:
+                return (s[1], s[2])
+        s = self.telemetry[0]
         return (s[1], s[2])
 
     def to_dict(self, now: float) -> dict[str, Any]:
@@ -181,6 +202,7 @@ class ServiceCore:
         self.last_update_wall: float | None = None
         self.started_wall = clock()
         self._staged: list[tuple[str, int | None, dict]] = []
+        self.counter_sources: list = []   # callables -> {name: count}, merged into diagnostics
         self._restore()
         if self.mission == "idle" and config.autostart:
             self._set_mission("running", "autostart")
@@ -208,7 +230,7 @@ class ServiceCore:
             vs = self.vehicles.get(v) if v is not None else None
             if ev.kind == "plan" and vs is not None:
                 vs.target, vs.heading = tuple(p["target"][:2]), p["heading"]
-                vs.phase = "moving"
+                vs.phase, vs.plan_time = "moving", float(p["time"])
                 self.last_plan[v] = Plan.from_dict(p)
                 continue
             try:
@@ -228,10 +250,10 @@ class ServiceCore:
                 vs.pose_belief.append(tuple(p["belief"]))
             elif ev.kind == "bearing":
                 vs.last_bearing_time = max(vs.last_bearing_time, p["time"])
-                vs.accepted.add((p["time"], p["azimuth_raw"]))
+                vs.remember((p["time"], p["azimuth_raw"]), p["time"], self.config.reorder_window)
                 if p.get("completes_step"):
                     vs.steps += 1
-                    vs.phase, vs.target = "idle", None
+                    vs.phase, vs.target, vs.plan_time = "idle", None, None
         for vs in self.vehicles.values():
             if self.config.max_steps and vs.steps >= self.config.max_steps:
                 vs.phase = "done"
@@ -253,7 +275,10 @@ class ServiceCore:
             self.publish_diagnostics()
 
     def diagnostics(self) -> Diagnostics:
-        return Diagnostics(counters=dict(self.counters), last_rejections=list(self.rejections))
+        counters = dict(self.counters)
+        for source in self.counter_sources:
+            counters.update(source())
+        return Diagnostics(counters=counters, last_rejections=list(self.rejections))
 
     def publish_diagnostics(self) -> None:
         try:
@@ -264,6 +289,9 @@ class ServiceCore:
     # -- inputs ----------------------------------------------------------------------
     def handle_bearing_payload(self, key_vehicle: int | None, payload: bytes, now: float) -> None:
         """A sample on ``<prefix>/<vehicle>/bearing``: decode, check, hold or process."""
+        if len(payload) > MAX_PAYLOAD:
+            self.reject("bearing", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+            return
         try:
             b = Bearing.from_bytes(payload)
         except MessageError as exc:
@@ -277,18 +305,37 @@ class ServiceCore:
             self.reject("bearing", f"vehicle {b.vehicle} published on vehicle {key_vehicle}'s key")
             return
         if not vs.registered:
-            self.reject("bearing", f"vehicle {b.vehicle} has no position yet")
+            # valid but early (Zenoh keys are not ordered against each other): kept until the
+            # vehicle's first position, at most MAX_EARLY of them
+            if len(vs.early) >= MAX_EARLY:
+                self.reject("bearing", f"vehicle {b.vehicle} has no position yet ({MAX_EARLY} bearings waiting)")
+                return
+            vs.early.append(b)
+            self.counters["bearing.before_position"] += 1
             return
+        self._check_bearing(vs, b, now)
+
+    def _check_bearing(self, vs: VehicleState, b: Bearing, now: float) -> None:
         if (b.time, b.azimuth) in vs.accepted:
-            self.reject("bearing", f"duplicate bearing t={b.time} from vehicle {b.vehicle}")
+            # a re-delivery (Zenoh history after a restart, a retransmission): already journaled
+            self.counters["bearing.already_journaled"] += 1
             return
-        if b.time > vs.telemetry_time + FUTURE_TOLERANCE:
-            self.reject("bearing", f"timestamp {b.time:.3f} s is {b.time - vs.telemetry_time:.1f} s ahead of "
+        if any(h.time == b.time and h.azimuth == b.azimuth for _w, h in vs.held):
+            self.counters["bearing.already_held"] += 1
+            return
+        # until live telemetry arrives (just after a restart) the newest journaled pose is the reference
+        ref = vs.telemetry_time if vs.telemetry else vs.pose_times[-1]
+        if b.time > ref + FUTURE_TOLERANCE:
+            self.reject("bearing", f"timestamp {b.time:.3f} s is {b.time - ref:.1f} s ahead of "
                                    f"vehicle {b.vehicle}'s telemetry")
             return
         if b.time < vs.last_bearing_time - self.config.reorder_window:
             self.reject("bearing", f"out of order by {vs.last_bearing_time - b.time:.3f} s "
                                    f"> reorder window {self.config.reorder_window} s")
+            return
+        if b.time < vs.pose_times[0] - self.config.reorder_window:
+            self.reject("bearing", f"timestamp {b.time:.3f} s predates vehicle {b.vehicle}'s first position "
+                                   f"({vs.pose_times[0]:.3f} s)")
             return
         if b.time > vs.telemetry_time + 1e-9:
             vs.held.append((now, b))
@@ -297,7 +344,7 @@ class ServiceCore:
         self._stage(vs, b)
 
     def _release_held(self, vs: VehicleState, now: float, force: bool = False) -> None:
-        if not vs.held:
+        if not vs.held or not vs.telemetry:   # no live telemetry yet: nothing to attach a pose to
             return
         keep = []
         for wall, b in sorted(vs.held, key=lambda wb: wb[1].time):
@@ -319,7 +366,9 @@ class ServiceCore:
             belief = vs.belief_at(b.time) or vs.pose_belief[-1]
             last = vs.pose_belief[-1]
             d = (belief[0] - last[0], belief[1] - last[1])
-            if math.hypot(*d) > 1e-6 * max(self._step(), 1e-9):
+            # below 0.1 % of a step the vehicle has not moved: a sub-micron odometry factor
+            # makes the graph indeterminate (GTSAM), so the bearing joins the last pose
+            if math.hypot(*d) > MIN_MOVE * max(self._step(), 1e-9):
                 ev = {"vehicle": v, "displacement": list(d), "heading": math.atan2(d[1], d[0]), "time": b.time,
                       "belief": list(belief)}
                 self._staged.append(("odometry", v, ev))
@@ -330,10 +379,11 @@ class ServiceCore:
                      and b.time >= vs.arrival_time - 1e-6)
         if completes:
             vs.phase = "completing"
+        floor = self.scenario.bearing_std if self.config.sigma_floor < 0 else self.config.sigma_floor
         ev = {"vehicle": v, "pose_index": k, "azimuth": b.azimuth, "azimuth_raw": b.azimuth, "frame": b.frame,
-              "sigma": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
+              "sigma": max(b.sigma, floor), "sigma_reported": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
         self._staged.append(("bearing", v, ev))
-        vs.accepted.add((b.time, b.azimuth))
+        vs.remember((b.time, b.azimuth), b.time, self.config.reorder_window)
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
 
     def flush(self, now: float) -> None:
@@ -417,19 +467,38 @@ class ServiceCore:
             if not (math.isfinite(x) and math.isfinite(y)):
                 self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED not finite")
                 return
+            if max(abs(x), abs(y)) > MAX_COORDINATE:
+                self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED ({x:.3g}, {y:.3g}) m implausible")
+                return
             if vs.telemetry and t < vs.telemetry_time:
                 self.counters["mavlink.telemetry_out_of_order"] += 1
+                return
+            if vs.telemetry and vs.link != "lost" and t > vs.telemetry_time + MAX_TELEMETRY_JUMP:
+                self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED time {t:.3f} s jumps "
+                                       f"{t - vs.telemetry_time:.0f} s ahead")
                 return
             vs.telemetry.append((t, x, y))
             if not vs.registered:
                 self._register(vs, t, x, y)
+                early, vs.early = vs.early, []
+                for b in early:
+                    self._check_bearing(vs, b, now)
             if vs.phase == "moving" and vs.target is not None:
                 if math.hypot(x - vs.target[0], y - vs.target[1]) <= self._tolerance():
-                    vs.phase, vs.arrival_time, vs.arrival_wall = "awaiting-bearing", t, now
+                    # at the target: after a restart the bearing may predate this sample, so any
+                    # bearing after the plan was made completes the step
+                    arrival = t if vs.plan_time is None else min(t, vs.plan_time + 1e-3)
+                    vs.phase, vs.arrival_time, vs.arrival_wall = "awaiting-bearing", arrival, now
+                    vs.plan_time = None
+            if vs.resume_pending and vs.link == "ready":
+                vs.resume_pending = False
+                self._resume_vehicle(vs, now)
             self._release_held(vs, now)
         elif mtype == "ATTITUDE":
-            if math.isfinite(msg.yaw):
+            if math.isfinite(msg.yaw) and abs(msg.yaw) <= 2 * math.pi:
                 vs.yaw = float(msg.yaw)
+            else:
+                self.reject("mavlink", f"vehicle {vehicle} ATTITUDE yaw {msg.yaw!r} out of range", publish=False)
         elif mtype == "COMMAND_ACK":
             if msg.result != M.MAV_RESULT_ACCEPTED:
                 self.reject("mavlink", f"vehicle {vehicle} refused command {msg.command}: result {msg.result}")
@@ -467,9 +536,15 @@ class ServiceCore:
     def _resume_vehicle(self, vs: VehicleState, now: float) -> None:
         if vs.phase == "done" or not vs.registered:
             return
-        if vs.phase in ("moving", "awaiting-bearing") and vs.target is not None:
-            vs.phase = "moving"
+        if vs.phase == "moving" and vs.target is not None:
+            if not vs.telemetry:
+                # just restarted: the vehicle may already be at the target (and its bearing on
+                # the way); decide on the first telemetry sample instead of re-sending blindly
+                vs.resume_pending = True
+                return
             self._send_target(vs, now, resend=True)
+        elif vs.phase == "awaiting-bearing":
+            pass  # arrived: re-sending would make the vehicle take another bearing
         elif vs.phase == "idle":
             self._plan_and_send(vs, now)
 
@@ -541,9 +616,11 @@ class ServiceCore:
         if snap is None or snap.source is None or len(azimuths) < 2:
             # nothing to aim at yet: turn perpendicular to our latest bearing (a circle
             # about the source, the identification intuition), else keep the heading
-            mine = [b for b in self.est.bearings if b.vehicle == vs.vehicle]
-            if mine:
-                return wrap_angle(self.est.world_azimuth(mine[-1]) + math.pi / 2), "fallback-perpendicular", 0.0
+            rows = self.est.bearings.array
+            mine = np.flatnonzero(rows[:, 0] == vs.vehicle)
+            if mine.size:
+                last = self.est.bearings[int(mine[-1])]
+                return wrap_angle(self.est.world_azimuth(last) + math.pi / 2), "fallback-perpendicular", 0.0
             return float(cur_pose[2]), "fallback-heading", 0.0
         criterion = parse_criterion(self.config.criterion)
         joint = self.est.joint_covariance(vs.vehicle) if criterion.family == "posterior" else None
@@ -597,7 +674,7 @@ class ServiceCore:
             self._release_held(vs, now)
             if vs.link != "ready" or self.mission != "running":
                 continue
-            if vs.phase == "moving" and now - vs.target_wall > self.config.arrival_timeout:
+            if vs.phase == "moving" and vs.telemetry and now - vs.target_wall > self.config.arrival_timeout:
                 if vs.resends < self.config.max_resends:
                     vs.resends += 1
                     self._send_target(vs, now, resend=True)
@@ -637,6 +714,7 @@ class ServiceCore:
             pass
         elif command == "start" or command == "resume":
             if self.mission in ("completed",):
+                self.reject("mission", f"{command}: mission already {self.mission}")
                 raise ConfigError(f"mission already {self.mission}: {self.mission_reason}")
             self._set_mission("running", command)
             for vs in self.vehicles.values():
@@ -644,6 +722,7 @@ class ServiceCore:
                     self._resume_vehicle(vs, now)
         elif command == "pause":
             if self.mission != "running":
+                self.reject("mission", f"pause: mission is {self.mission}")
                 raise ConfigError(f"cannot pause a {self.mission} mission")
             self._set_mission("paused", "request")
         elif command == "stop":
@@ -652,6 +731,31 @@ class ServiceCore:
             self.reject("mission", f"unknown mission command {command!r}")
             raise ConfigError(f"unknown mission command {command!r}: use start, pause, resume, stop or status")
         return self.mission_status()
+
+    def request(self, name: str, payload: bytes) -> dict[str, Any]:
+        """Answer a ``config`` or ``mission`` queryable request with a payload (JSON bytes):
+        ``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``; every refusal is counted."""
+        try:
+            if len(payload) > MAX_PAYLOAD:
+                self.reject(name, f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+                raise ConfigError(f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+            try:
+                request = json.loads(payload.decode("utf-8"), parse_constant=_no_constant) if payload else {}
+            except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+                self.reject(name, f"request is not JSON: {exc}")
+                raise ConfigError(f"request is not JSON: {exc}") from exc
+            if name == "config":
+                return {"ok": True, "config": self.change_config(request)}
+            if name == "mission":
+                cmd = request.get("command") if isinstance(request, dict) else None
+                if not isinstance(request, dict) or (cmd is not None and not isinstance(cmd, str)):
+                    usage = 'mission request must be {"command": "start|pause|resume|stop|status"}'
+                    self.reject(name, usage)
+                    raise ConfigError(usage)
+                return {"ok": True, "mission": self.mission_command(cmd)}
+            return {"ok": False, "error": f"unknown queryable {name}"}
+        except RobustlocError as exc:
+            return {"ok": False, "error": str(exc)}
 
     def mission_status(self) -> dict[str, Any]:
         return {"state": self.mission, "reason": self.mission_reason,
@@ -684,6 +788,10 @@ class ServiceCore:
                 "vehicles_lost": lost, "uptime_s": round(now - self.started_wall, 3),
                 "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),
                 "estimator_failures": self.counters.get("estimator.failures", 0)}
+
+
+def _no_constant(name: str) -> float:
+    raise ValueError(f"non-finite number {name} is not allowed")
 
 
 def _predicted_update(joint: np.ndarray, source: np.ndarray, at: np.ndarray, sigma: float) -> np.ndarray:

@@ -26,12 +26,13 @@ import time
 from typing import Any
 
 import zenoh
+import zenoh.ext
 
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
-from robustloc.bridges.signing import SigningConfig
+from robustloc.bridges.signing import SigningConfig, load_key
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
-from robustloc.errors import ConfigError, RobustlocError
+from robustloc.errors import RobustlocError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.journal import Journal
@@ -40,7 +41,8 @@ log = logging.getLogger(__name__)
 
 WORKER_TICK = 0.05       # s between periodic checks
 WATCHDOG = 2.0           # s: heartbeat stops if the worker has not looped for this long
-MAX_QUEUE = 100_000
+MAX_QUEUE = 20_000       # inputs waiting for the worker (bounded memory)
+ENQUEUE_BLOCK = 2.0      # s a callback may wait for room before a sample is dropped
 
 
 def zenoh_settings(config: ServiceConfig) -> ZenohSettings:
@@ -66,6 +68,8 @@ class Service:
     def __init__(self, config: ServiceConfig, session: zenoh.Session | None = None) -> None:
         self.config = config
         self._own_session = session is None
+        if config.signing_key:
+            load_key(config.signing_key)  # refuse a bad key file (mode, size) before the journal is written
         self.journal = Journal(config.journal)
         self.session = session
         self.links: dict[int, MavlinkLink] = {}
@@ -103,7 +107,14 @@ class Service:
                                ("diagnostics", keys.diagnostics(p))):
                 self.publishers[topic] = self.session.declare_publisher(key)
             self.core = ServiceCore(self.config, self.journal, _ZenohOutputs(self))
-            self._subs.append(self.session.declare_subscriber(f"{p}/*/bearing", self._on_bearing))
+            self.core.counter_sources.append(self._link_counters)
+            # history + recovery: bearings the vehicles published while this service was down
+            # (or a link was cut) are fetched from their publishers' caches; the core skips
+            # those already in the journal (bearing.already_journaled)
+            self._subs.append(zenoh.ext.declare_advanced_subscriber(
+                self.session, f"{p}/*/bearing", self._on_bearing,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+                recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True))
             for name in keys.SERVICE_QUERYABLES:
                 self._queryables.append(self.session.declare_queryable(
                     keys.service_queryable(p, name), lambda q, name=name: self._on_query(name, q)))
@@ -179,8 +190,12 @@ class Service:
 
     # -- callbacks (enqueue only) ----------------------------------------------------------
     def _enqueue(self, item: tuple) -> None:
+        """Hand an input to the worker. When the queue is full this blocks (up to
+        ENQUEUE_BLOCK s): Zenoh then pushes back on a publisher declared with
+        CongestionControl.BLOCK instead of anything being dropped; only past that the
+        sample is dropped and counted."""
         try:
-            self._queue.put_nowait(item)
+            self._queue.put(item, timeout=ENQUEUE_BLOCK)
         except queue.Full:
             self.dropped += 1
 
@@ -246,25 +261,19 @@ class Service:
             core.reject(kind, str(exc))
 
     def _answer(self, core: ServiceCore, name: str, query: zenoh.Query, payload: bytes) -> None:
-        try:
-            try:
-                request = json.loads(payload.decode("utf-8")) if payload else {}
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                core.reject(name, f"request is not JSON: {exc}")
-                raise ConfigError(f"request is not JSON: {exc}") from exc
-            if name == "config":
-                body = {"ok": True, "config": core.change_config(request)}
-            elif name == "mission":
-                cmd = request.get("command") if isinstance(request, dict) else None
-                if not isinstance(request, dict) or (cmd is not None and not isinstance(cmd, str)):
-                    core.reject(name, "mission request must be {\"command\": \"start|pause|resume|stop|status\"}")
-                    raise ConfigError("mission request must be {\"command\": \"start|pause|resume|stop|status\"}")
-                body = {"ok": True, "mission": core.mission_command(cmd)}
-            else:
-                body = {"ok": False, "error": f"unknown queryable {name}"}
-        except RobustlocError as exc:
-            body = {"ok": False, "error": str(exc)}
-        query.reply(query.key_expr, json.dumps(body).encode())
+        query.reply(query.key_expr, json.dumps(core.request(name, payload)).encode())
+        query.drop()   # finalise now: the querier's get() returns at once, not when the object is freed
+
+    def _link_counters(self) -> dict[str, int]:
+        """Bad frames the MAVLink links dropped (bad CRC, garbage, ...), for diagnostics."""
+        out = {}
+        for v, link in list(self.links.items()):
+            for name, n in link.stats.items():
+                if n and name not in ("received", "sent", "sent_raw"):
+                    out[f"link.{v}.{name}"] = n
+        if self.dropped:
+            out["queue.dropped"] = self.dropped
+        return out
 
     def _refresh_snapshots(self) -> None:
         core = self.core

@@ -140,7 +140,8 @@ def run_demo_mission(opts: DemoOptions) -> DemoResult:
                 svc_session.declare_subscriber(keys.sim_truth(opts.prefix), on_truth)]
         bridge = None
         sim = SitlVehicle(scenario, SitlConfig(vehicle=1, seed=opts.seed, lockstep=True, prefix=opts.prefix,
-                                               camera=opts.camera), session=veh_session)
+                                               camera=opts.camera, goniometer=not opts.camera),
+                          session=veh_session)
         if opts.camera:
             from robustloc.bridges.vision import VisionBridge
             bridge = VisionBridge(veh_session, 1, opts.prefix)

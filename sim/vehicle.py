@@ -77,6 +77,7 @@ CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILIT
 #: SET_POSITION_TARGET_LOCAL_NED: the only supported use is "position only":
 #: x, y given (z ignored or not), velocity, acceleration, yaw and yaw rate ignored (3576 / 3580).
 POSITION_ONLY_MASK = 3580
+MAX_TARGET_M = 1e7  # m: |x|, |y| of a target beyond this are refused
 _IGNORE_X, _IGNORE_Y, _IGNORE_Z = 1, 2, 4
 _MUST_IGNORE = 8 | 16 | 32 | 64 | 128 | 256 | 1024 | 2048
 _SUPPORTED_FRAMES = (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED, M.MAV_FRAME_BODY_NED,
@@ -141,6 +142,7 @@ def default_params(scenario: Scenario, vehicle: int) -> list[Param]:
     return [
         Param("SYSID_THISMAV", vehicle, _INT16, 1, 255, "MAVLink system id (takes effect on restart)"),
         Param("SYSID_MYGCS", 255, _INT16, 1, 255, "system id of the ground station whose heartbeat the failsafe watches"),
+        Param("SYSID_ENFORCE", 0, _INT8, 0, 1, "1 = accept commands only from SYSID_MYGCS"),
         Param("FRAME_CLASS", 1, _INT8, 0, 3, "1 = Rover"),
         Param("INITIAL_MODE", MANUAL, _INT8, 0, 16, "mode at boot"),
         Param("ARMING_CHECK", 1, _INT32, 0, 2**31 - 1),
@@ -284,6 +286,7 @@ class Rover:
         self.camera_sinks: list[Callable[[BearingReading, bytes], None]] = []
         self.truth_sinks: list[Callable[[bytes], None]] = []
         self.sink_errors = 0
+        self.rejected_sysid = 0
 
         self.time_us = 0
         self.mode = int(self.params["INITIAL_MODE"]) if int(self.params["INITIAL_MODE"]) in MODES else MANUAL
@@ -651,6 +654,10 @@ class Rover:
             return
         if mtype != "HEARTBEAT" and not self._for_me(msg):
             return
+        if (int(self.params["SYSID_ENFORCE"]) and mtype not in ("HEARTBEAT", "RADIO", "RADIO_STATUS")
+                and msg.get_srcSystem() != int(self.params["SYSID_MYGCS"])):
+            self.rejected_sysid += 1   # as ArduPilot's accept_packet: silently dropped
+            return
         try:
             handler(msg, wall)
         except (ValueError, TypeError, OverflowError, struct.error) as exc:
@@ -690,7 +697,7 @@ class Rover:
         elif command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             result = M.MAV_RESULT_ACCEPTED if self.set_mode(RTL) else M.MAV_RESULT_FAILED
         elif command == M.MAV_CMD_DO_CHANGE_SPEED:
-            if math.isfinite(p[1]) and p[1] > 0:
+            if math.isfinite(p[1]) and 0 < p[1] <= self.params.get("CRUISE_SPEED").maximum:
                 self.speed_override = float(p[1])
                 result = M.MAV_RESULT_ACCEPTED
             else:
@@ -825,6 +832,9 @@ class Rover:
         if not (math.isfinite(x) and math.isfinite(y)):
             self.text(M.MAV_SEVERITY_WARNING, "Target rejected: not finite")
             return
+        if max(abs(x), abs(y)) > MAX_TARGET_M:  # ArduPilot refuses targets outside valid lat/lng
+            self.text(M.MAV_SEVERITY_WARNING, "Target rejected: out of range")
+            return
         frame = msg.coordinate_frame
         if frame == M.MAV_FRAME_LOCAL_NED:
             target = np.array([x, y])
@@ -955,6 +965,7 @@ class ZenohTransport:
 # --- the runner ------------------------------------------------------------------------------
 
 LOCKSTEP_TICK_US = 20_000  # 50 Hz physics, like a Rover main loop tick
+BEARING_CACHE = 1024       # bearings kept for late or recovering subscribers (Zenoh advanced pub)
 
 
 @dataclass(frozen=True)
@@ -968,6 +979,7 @@ class SitlConfig:
     udp: tuple[str, ...] = ()
     prefix: str = "robustloc"
     camera: bool = False
+    goniometer: bool = True     # publish goniometer bearings (off: the camera + vision bridge give them)
     params: tuple[tuple[str, float], ...] = field(default_factory=tuple)
 
 
@@ -1021,6 +1033,15 @@ class SitlVehicle:
         with self._lock:
             return self.rover.state()
 
+    @property
+    def link_stats(self) -> dict[str, int]:
+        """Counters of the Zenoh MAVLink link (received, bad_signature, unsigned_rejected, ...);
+        empty before :meth:`start` or without a Zenoh session."""
+        for t in self._owned:
+            if isinstance(t, ZenohTransport):
+                return t.link.stats
+        return {}
+
     def start(self) -> "SitlVehicle":
         if self._thread is not None:
             raise InputError("SitlVehicle already started")
@@ -1041,15 +1062,22 @@ class SitlVehicle:
             rover.transports.append(t)
         rover.transports.extend(self._extra_transports)
         if self.session is not None:
+            import zenoh.ext
+
             from robustloc.bridges import keys
 
             z = ZenohTransport(self.session, cfg.vehicle, self.deliver, prefix=cfg.prefix, signing=self.signing)
             self._owned.append(z)
             rover.transports.append(z)
-            bearing_pub = self.session.declare_publisher(keys.bearing(cfg.prefix, cfg.vehicle))
+            # cached, so a service that was down (or cut off) when a bearing was taken gets it
+            # back from history on (re)connection: no measurement is lost to a restart
+            bearing_pub = zenoh.ext.declare_advanced_publisher(
+                self.session, keys.bearing(cfg.prefix, cfg.vehicle), cache=zenoh.ext.CacheConfig(BEARING_CACHE),
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=0.5), publisher_detection=True)
             truth_pub = self.session.declare_publisher(keys.sim_truth(cfg.prefix))
             self._publishers += [bearing_pub, truth_pub]
-            rover.bearing_sinks.append(lambda r: bearing_pub.put(r.to_message().to_bytes()))
+            if cfg.goniometer:
+                rover.bearing_sinks.append(lambda r: bearing_pub.put(r.to_message().to_bytes()))
             rover.truth_sinks.append(truth_pub.put)
             if cfg.camera:
                 camera_pub = self.session.declare_publisher(keys.camera(cfg.prefix, cfg.vehicle))

@@ -6,11 +6,13 @@
   ``tcp/127.0.0.1:<free port>`` with multicast scouting off; yields a ``ZenohPair``
   (``.a`` listens, ``.b`` connects, ``.endpoint`` is the locator).
 - ``zenoh_session`` fixture: one in-process session with no endpoints.
+- ``--nightly`` (or ``ROBUSTLOC_NIGHTLY=1``): longer fuzz and soak runs; ``nightly`` fixture.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -92,3 +94,14 @@ def zenoh_session() -> Iterator[zenoh.Session]:
         yield session
     finally:
         session.close()
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--nightly", action="store_true", default=False,
+                     help="longer fuzz and soak runs (same as ROBUSTLOC_NIGHTLY=1)")
+
+
+@pytest.fixture
+def nightly(request: pytest.FixtureRequest) -> bool:
+    """True for the long (nightly-style) runs of the fuzz and soak tests."""
+    return bool(request.config.getoption("--nightly")) or os.environ.get("ROBUSTLOC_NIGHTLY", "") not in ("", "0")

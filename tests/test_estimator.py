@@ -212,3 +212,27 @@ def test_bearing_arrays_cache_equals_naive_gather(frame):
         naive_m = np.array([est.world_azimuth(b) for b in est.bearings])
         assert np.array_equal(pos, naive_u)
         assert np.allclose(np.cos(m), np.cos(naive_m), atol=1e-12) and np.allclose(np.sin(m), np.sin(naive_m), atol=1e-12)
+
+
+def test_idle_vehicle_keeps_its_latest_pose_while_another_moves():
+    # vehicle 2 stands still for many more updates than the window; its current pose must
+    # stay in the graph (it used to be marginalised, then its next odometry step failed)
+    est = E.GraphEstimator(E.EstimatorConfig(lag=5))
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    est.add_vehicle(2, (0.5, -0.5, 0.0))
+    rng = np.random.default_rng(4)
+    u = np.zeros(2)
+    est.add_bearing(2, azimuth(SOURCE, [0.5, -0.5]))
+    for k in range(40):
+        a = azimuth(SOURCE, u) + math.pi / 2
+        u = motion_step(u, a, 0.01)
+        est.add_odometry(1, 0.01 * np.array([math.cos(a), math.sin(a)]), a)
+        est.add_bearing(1, wrap_angle(azimuth(SOURCE, u) + rng.uniform(-BOUND, BOUND)))
+        s = est.update()
+        assert s.failure == ""
+    assert est.joint_covariance(2) is not None
+    est.add_odometry(2, (0.0, 0.01))
+    est.add_bearing(2, azimuth(SOURCE, [0.5, -0.49]))
+    s = est.update()
+    assert s.failure == "" and s.observable
+    assert est.joint_covariance(2) is not None

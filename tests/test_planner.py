@@ -228,7 +228,7 @@ def test_guard_prevents_divergence_closed_loop():
     """paper-2016, uncertainty-d, 20 seeds, 120 steps: greedy diverges, guarded does not.
 
     Measured (90 candidates): unguarded 19/20 runs end > 0.5 m off (parked on a wrong early
-    estimate, median error 0.99 m); guarded median 0.043 m, worst 0.074 m
+    estimate, median error 0.99 m); guarded median 0.038 m, worst 0.068 m
     (identification-d for comparison: median 0.053 m, worst 0.127 m).
     """
     off = np.array([closed_loop("uncertainty-d", TrapGuard.off(), seed)[0] for seed in range(20)])
