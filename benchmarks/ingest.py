@@ -5,7 +5,7 @@
 The service runs in this process (its own Zenoh session, listening on a free loopback
 port, a real SQLite journal in a temp folder); a second session (connected over
 ``tcp/127.0.0.1``) plays the vehicles: heartbeat (GUIDED, armed), one
-LOCAL_POSITION_NED far enough ahead in time, then valid bearings as fast as one
+LOCAL_POSITION_NED at t = 1 s and 2 s, then valid bearings stamped in between as fast as one
 publisher (congestion control BLOCK, so Zenoh applies back-pressure instead of
 dropping) can put them. The mission is paused so the vehicles stay put: every bearing
 lands on the current pose, a stationary goniometer streaming at full rate.
@@ -85,8 +85,10 @@ def main() -> None:
         hb = threading.Thread(target=heartbeats, daemon=True)
         hb.start()
         for i, link in enumerate(links):
-            # position at t = 1e6 s: every bearing (t < 1e6) has its pose already
-            link.send(link.mav.local_position_ned_encode(1_000_000_000, 0.1 * i, -0.5, 0, 0, 0, 0))
+            # standing still: positions at t = 1 s and t = 2 s; bearings are stamped in between
+            # (1 s + 1 us per bearing), so each one already has its pose
+            link.send(link.mav.local_position_ned_encode(1000, 0.1 * i, -0.5, 0, 0, 0, 0))
+            link.send(link.mav.local_position_ned_encode(2000, 0.1 * i, -0.5, 0, 0, 0, 0))
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and not all(vs.registered for vs in svc.core.vehicles.values()):
             time.sleep(0.01)
@@ -101,7 +103,7 @@ def main() -> None:
                 if lag > 0:
                     time.sleep(lag)
             for v, pub in zip(vehicles, pubs):
-                pub.put(Bearing(vehicle=v, time=1.0 + 1e-4 * seq, azimuth=1.0 + 1e-6 * seq, frame="world",
+                pub.put(Bearing(vehicle=v, time=1.0 + 1e-6 * seq, azimuth=1.0 + 1e-6 * seq, frame="world",
                                 sigma=SIGMA, seq=seq).to_bytes())
                 published += 1
         t_pub = time.perf_counter() - t0

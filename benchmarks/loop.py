@@ -2,19 +2,20 @@
 
     python benchmarks/loop.py [--steps 1000] [--rate 20] [--warmup 120]
 
-The service runs in this process on its own Zenoh session (listening on a free
-loopback port); a minimal MAVLink vehicle on a second session (connected over
-``tcp/127.0.0.1``) answers every target at once: LOCAL_POSITION_NED at the target, then
+The service runs as its own process (``robustloc serve``, listening on a free loopback
+port); a minimal MAVLink vehicle in this process (connected over ``tcp/127.0.0.1``)
+answers every target at once: LOCAL_POSITION_NED at the target, then
 a bearing (paper-2016 noise). The clock starts when the bearing is put and stops when
 the next target frame arrives on the vehicle's ``mavlink/in`` key. ``--warmup`` steps
 first grow the graph (the issue's "120-step graph"), then ``--steps`` are timed at
-``--rate`` Hz. In the same run a raw Zenoh ping/pong between the same two sessions, at
-the same rate and payload size, gives the transport's own round trip. The service's
-compute per step (estimator update + journal + planning) is read from its own timings.
+``--rate`` Hz. In the same run a raw Zenoh ping/pong between this process and an echo
+process, at the same rate and payload size, gives the transport's own two-process round
+trip. The service's compute per step (estimator update, planning, journal commit) is
+read from the timings it publishes on ``<prefix>/estimate``.
 
 Prints a table and, last, one JSON line
 ``{"loop_p50_ms", "loop_p99_ms", "ping_p50_ms", "overhead_p50_ms", "plan_p50_ms", ...}``
-where overhead = loop - ping - (update + plan) at p50.
+where overhead = loop - ping - (update + plan) at p50 (it includes the journal's fsync).
 """
 
 from __future__ import annotations
@@ -24,7 +25,10 @@ import json
 import math
 import platform
 import queue
+import signal
 import socket
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -34,11 +38,9 @@ import numpy as np
 
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
-from robustloc.bridges.messages import Bearing
+from robustloc.bridges.messages import Bearing, Estimate
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.graphs.models import azimuth, wrap_angle
-from robustloc.service.config import ServiceConfig
-from robustloc.service.daemon import Service
 
 SOURCE = np.array([0.0, 1.0])
 BOUND = math.radians(10.0)
@@ -91,11 +93,9 @@ class FakeVehicle:
         self.link.close()
 
 
-def ping_pong(a, b, n: int, rate: float, size: int) -> np.ndarray:
-    """Round trip b -> a -> b of ``size``-byte payloads, one every 1/rate s."""
+def ping_pong(b, n: int, rate: float, size: int) -> np.ndarray:
+    """Round trip b -> echo process -> b of ``size``-byte payloads, one every 1/rate s."""
     got: queue.Queue = queue.Queue()
-    pong_pub = a.declare_publisher("bench/pong")
-    sub_a = a.declare_subscriber("bench/ping", lambda s: pong_pub.put(s.payload.to_bytes()))
     sub_b = b.declare_subscriber("bench/pong", lambda s: got.put(time.perf_counter()))
     ping_pub = b.declare_publisher("bench/ping")
     payload = bytes(size)
@@ -111,23 +111,46 @@ def ping_pong(a, b, n: int, rate: float, size: int) -> np.ndarray:
         except queue.Empty:
             pass
         time.sleep(max(0.0, t_next - time.perf_counter()))
-    for x in (sub_a, sub_b, ping_pub, pong_pub):
+    for x in (sub_b, ping_pub):
         x.undeclare()
     return np.array(out) * 1e3
 
 
+ECHO = """
+import sys, zenoh
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("listen/endpoints", '["%s"]' % sys.argv[1])
+with zenoh.open(conf) as s:
+    pub = s.declare_publisher("bench/pong")
+    sub = s.declare_subscriber("bench/ping", lambda smp: pub.put(smp.payload.to_bytes()))
+    print("ready", flush=True)
+    sys.stdin.read()
+"""
+
+
 def run(steps: int, rate: float, warmup: int) -> dict:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    a = open_session(ZenohSettings(listen=(endpoint,)))
-    b = open_session(ZenohSettings(connect=(endpoint,)))
+    """Service and echo peer in their own processes; the vehicle side here."""
+    svc_ep, echo_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     tmp = Path(tempfile.mkdtemp(prefix="robustloc-loop-"))
-    config = ServiceConfig(journal=str(tmp / "journal.db"), max_steps=0, criterion="posterior-d")
-    lat, comp, plan, upd, jrn = [], [], [], [], []
-    vehicle = FakeVehicle(b)
+    service = subprocess.Popen([sys.executable, "-m", "robustloc.cli", "serve", "--journal", str(tmp / "journal.db"),
+                                "--max-steps", "0", "--criterion", "posterior-d", "--zenoh-listen", svc_ep],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    echo = subprocess.Popen([sys.executable, "-c", ECHO, echo_ep], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True)
+    lat = []
+    timings: list[dict] = []
     try:
-        with Service(config, session=a) as svc:
+        if "robustloc serve" not in service.stdout.readline() or echo.stdout.readline().strip() != "ready":
+            raise RuntimeError("service or echo peer did not start")
+        b = open_session(ZenohSettings(connect=(svc_ep, echo_ep)))
+        est_sub = b.declare_subscriber(keys.estimate("robustloc"), lambda smp: timings.append(
+            Estimate.from_bytes(smp.payload.to_bytes()).timings))
+        vehicle = FakeVehicle(b)
+        try:
             vehicle.position(0.0, 0.0)
-            t_first, x, y = vehicle.targets.get(timeout=20)
+            _t_first, x, y = vehicle.targets.get(timeout=30)
             for k in range(warmup + steps):
                 t_next = time.perf_counter() + 1.0 / rate
                 vehicle.t_ms += 100
@@ -136,22 +159,32 @@ def run(steps: int, rate: float, warmup: int) -> dict:
                 t1, x, y = vehicle.targets.get(timeout=10)
                 if k >= warmup:
                     lat.append(1e3 * (t1 - t0))
-                    tm = dict(svc.core.timings)
-                    upd.append(tm.get("update_ms", math.nan))
-                    plan.append(tm.get("plan_ms", math.nan))
-                    jrn.append(tm.get("journal_ms", math.nan))
-                    comp.append(upd[-1] + plan[-1])
                 time.sleep(max(0.0, t_next - time.perf_counter()))
-            bearings = svc.core.state()["estimate"]["bearings"]
-        payload_size = len(Bearing(vehicle=1, time=1.0, azimuth=0.1, frame="world", sigma=0.1).to_bytes())
-        ping = ping_pong(a, b, steps, rate, payload_size)
+            time.sleep(0.2)
+            state = json.loads(list(b.get(keys.service_queryable("robustloc", "state"), timeout=5))[0]
+                               .ok.payload.to_bytes())
+            bearings = state["estimate"]["bearings"]
+            payload_size = len(Bearing(vehicle=1, time=1.0, azimuth=0.1, frame="world", sigma=0.1).to_bytes())
+            ping = ping_pong(b, n=steps, rate=rate, size=payload_size)
+        finally:
+            vehicle.close()
+            est_sub.undeclare()
+            b.close()
     finally:
-        vehicle.close()
-        b.close()
-        a.close()
-    lat, comp, plan, upd, jrn = map(np.array, (lat, comp, plan, upd, jrn))
+        service.send_signal(signal.SIGTERM)
+        echo.stdin.close()
+        for proc in (service, echo):
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    tail = timings[-steps:]
+    upd = np.array([t.get("update_ms", math.nan) for t in tail])
+    plan = np.array([t.get("plan_ms", math.nan) for t in tail])
+    jrn = np.array([t.get("journal_ms", math.nan) for t in tail])
+    lat = np.array(lat)
     p = lambda v, q: float(np.percentile(v, q))  # noqa: E731
-    return {"lat": lat, "ping": ping, "comp": comp, "plan": plan, "upd": upd, "jrn": jrn, "bearings": bearings,
+    return {"lat": lat, "ping": ping, "comp": upd + plan, "plan": plan, "upd": upd, "jrn": jrn, "bearings": bearings,
             "p": p}
 
 

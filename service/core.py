@@ -58,6 +58,7 @@ POSITION_ONLY_MASK = 3580
 MISSION_STATES = ("idle", "running", "paused", "stopped", "completed")
 MAX_REJECTIONS = 50
 FUTURE_TOLERANCE = 5.0  # s a bearing may lead the vehicle's newest telemetry before it is refused
+DUPLICATE_MEMORY = 65_536  # accepted-bearing keys kept per vehicle for the duplicate check
 HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
 MAX_EARLY = 256         # bearings kept per vehicle before its first position
 MIN_MOVE = 1e-3         # fraction of a step below which telemetry jitter is not a move (no odometry)
@@ -145,12 +146,20 @@ class VehicleState:
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
 
     def remember(self, key: tuple, t: float, window: float) -> None:
-        """Record an accepted bearing's key; forget those older than the reorder window."""
-        self.accepted[key] = t
+        """Record an accepted bearing's key for the duplicate check; forget those older
+        than the reorder window (refused as out of order anyway) and, past
+        DUPLICATE_MEMORY keys, the oldest (far more than the 1 024 samples a publisher's
+        cache can re-deliver), so memory stays bounded at any bearing rate."""
+        self.accepted[hash(key)] = t
+        if len(self.accepted) > DUPLICATE_MEMORY:
+            del self.accepted[next(iter(self.accepted))]
         if len(self.accepted) > self._prune_at:
             horizon = max(self.last_bearing_time, t) - window - 1e-6
             self.accepted = {k: v for k, v in self.accepted.items() if v >= horizon}
             self._prune_at = max(4096, 2 * len(self.accepted))   # amortised O(1)
+
+    def seen(self, key: tuple) -> bool:
+        return hash(key) in self.accepted
 
     @property
     def telemetry_time(self) -> float:
@@ -316,7 +325,7 @@ class ServiceCore:
         self._check_bearing(vs, b, now)
 
     def _check_bearing(self, vs: VehicleState, b: Bearing, now: float) -> None:
-        if (b.time, b.azimuth) in vs.accepted:
+        if vs.seen((b.time, b.azimuth)):
             # a re-delivery (Zenoh history after a restart, a retransmission): already journaled
             self.counters["bearing.already_journaled"] += 1
             return

@@ -1076,6 +1076,9 @@ class SitlVehicle:
                 sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=0.5), publisher_detection=True)
             truth_pub = self.session.declare_publisher(keys.sim_truth(cfg.prefix))
             self._publishers += [bearing_pub, truth_pub]
+            # liveliness token: <prefix>/liveliness/vehicle/<id> is alive while the SITL runs
+            self._publishers.append(self.session.liveliness().declare_token(
+                keys.liveliness_vehicle(cfg.prefix, cfg.vehicle)))
             if cfg.goniometer:
                 rover.bearing_sinks.append(lambda r: bearing_pub.put(r.to_message().to_bytes()))
             rover.truth_sinks.append(truth_pub.put)

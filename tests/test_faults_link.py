@@ -59,6 +59,9 @@ class TcpProxy:
                 client, _ = srv.accept()
             except OSError:
                 return
+            if self._server is not srv:   # accepted just as the proxy was cut: refuse it
+                client.close()
+                return
             try:
                 up = socket.create_connection(self.upstream, timeout=2)
             except OSError:
@@ -99,8 +102,12 @@ class TcpProxy:
     def cut(self) -> None:
         """Close every connection and refuse new ones until reopen()."""
         if self._server is not None:
-            self._server.close()
-            self._server = None
+            srv, self._server = self._server, None
+            try:
+                srv.shutdown(socket.SHUT_RDWR)   # wakes the accept() blocked in another thread
+            except OSError:
+                pass
+            srv.close()
         with self._lock:
             socks, self._socks = self._socks, []
         for s in socks:

@@ -284,3 +284,18 @@ def test_serve_cli_sigterm_exits_zero_and_replay_prints(tmp_path):
     assert bad.returncode == 1
     assert len(bad.stderr.strip().splitlines()) == 1 and "candidates" in bad.stderr
     assert not (tmp_path / "never.db").exists()
+
+
+def test_liveliness_tokens_announce_service_and_vehicle(tmp_path):
+    m = Mission(tmp_path, steps=1)
+    try:
+        with Service(m.config, session=m.pair.a):
+            m.start_sims()
+            alive = lambda key: [str(r.ok.key_expr) for r in m.pair.b.liveliness().get(key, timeout=2.0) if r.ok]  # noqa: E731
+            assert wait_until(lambda: alive(keys.liveliness_service("robustloc")), 5)
+            assert wait_until(lambda: alive(keys.liveliness_vehicle("robustloc", 1)), 5)
+            m.stop_sims()
+            # the token goes with the vehicle
+            assert wait_until(lambda: not alive(keys.liveliness_vehicle("robustloc", 1)), 5)
+    finally:
+        m.close()
