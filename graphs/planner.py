@@ -375,24 +375,84 @@ def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
     return heading, score, scores, int(np.count_nonzero(allowed)), fallback
 
 
+def lookahead_scores(state: PlannerState, headings, horizon: int) -> dict[str, np.ndarray]:
+    """Posterior criteria after ``horizon`` more bearings along a straight leg (fast path).
+
+    For candidate alpha the robot would take bearings at ``u_K + k r (cos a, sin a)``,
+    k = 1..H, predicted at s_hat; with the poses along the leg taken as known (their
+    odometry noise over H steps is small next to the bearing noise), the source
+    covariance after them is ``Sigma_H = (Sigma^-1 + sum_k g_k g_k^T / sigma_m^2)^-1``
+    (information form, g_k = azimuth_gradient(s_hat, u_k)). All candidates x H terms in
+    one vectorised expression; O(H) per candidate. H = 1 scores one step ahead with
+    known poses (the plain posterior family also carries the pose noise).
+    """
+    a = np.asarray(headings, dtype=float)
+    k = np.arange(1, horizon + 1, dtype=float)
+    px = state.current[0] + state.step * k[None, :] * np.cos(a)[:, None]
+    py = state.current[1] + state.step * k[None, :] * np.sin(a)[:, None]
+    dx, dy = state.source[0] - px, state.source[1] - py
+    rho2 = dx * dx + dy * dy
+    gx, gy = -dy / rho2, dx / rho2
+    w = 1.0 / state.bearing_std**2
+    i0 = np.linalg.inv(state.joint_cov[2:, 2:])
+    ixx = i0[0, 0] + w * np.sum(gx * gx, axis=1)
+    ixy = i0[0, 1] + w * np.sum(gx * gy, axis=1)
+    iyy = i0[1, 1] + w * np.sum(gy * gy, axis=1)
+    det = ixx * iyy - ixy * ixy
+    return _covariance_criteria(iyy / det, -ixy / det, ixx / det)
+
+
+def lookahead_scores_reference(state: PlannerState, headings, horizon: int) -> dict[str, np.ndarray]:
+    """:func:`lookahead_scores` rebuilt per candidate with explicit sums and inverses (tests)."""
+    out: dict[str, list] = {n: [] for n in ("d", "cond", "e", "a")}
+    info0 = np.linalg.inv(state.joint_cov[2:, 2:])
+    for alpha in np.asarray(headings, dtype=float):
+        info = info0.copy()
+        for k in range(1, horizon + 1):
+            u = state.current + k * state.step * np.array([math.cos(alpha), math.sin(alpha)])
+            g = azimuth_gradient(state.source, u)
+            info += np.outer(g, g) / state.bearing_std**2
+        for name, v in covariance_criteria(np.linalg.inv(info)).items():
+            out[name].append(float(v))
+    return {n: np.array(v) for n, v in out.items()}
+
+
+def _scorer(base, horizon: int, lookahead):
+    """The scorer for a plan: the one-step ``base`` or, for the posterior family with
+    horizon > 1, the look-ahead one."""
+    if horizon <= 1:
+        return base
+
+    def score(state, family, headings):
+        if family != "posterior":
+            return base(state, family, headings)
+        return lookahead(state, headings, horizon)
+
+    return score
+
+
 def plan_heading(state: PlannerState, criterion="uncertainty-d", candidates: int = 360, refine: bool = True,
-                 guard: TrapGuard | None = None) -> PlanResult:
+                 guard: TrapGuard | None = None, horizon: int = 1) -> PlanResult:
     """Choose the next heading alpha_{K+1} (rad, world) by the predicted criterion (fast path).
 
     ``criterion``: a Criterion or key like "uncertainty-d"; ``candidates``: grid size over
     (-pi, pi]; ``refine``: finer grids around the best candidate (never worse than the grid
-    best); ``guard``: TrapGuard (default TrapGuard(); TrapGuard.off() for the plain greedy rule).
+    best); ``guard``: TrapGuard (default TrapGuard(); TrapGuard.off() for the plain greedy rule);
+    ``horizon``: for the posterior family, score the source covariance after that many
+    steps along each candidate heading (:func:`lookahead_scores`); 1 = greedy one step.
     """
-    return _plan(state, criterion, candidates, refine, guard, candidate_scores)
+    return _plan(state, criterion, candidates, refine, guard, _scorer(candidate_scores, horizon, lookahead_scores),
+                 horizon)
 
 
 def plan_heading_reference(state: PlannerState, criterion="uncertainty-d", candidates: int = 360,
-                           refine: bool = False, guard: TrapGuard | None = None) -> PlanResult:
+                           refine: bool = False, guard: TrapGuard | None = None, horizon: int = 1) -> PlanResult:
     """Same as :func:`plan_heading` but scored by :func:`reference_scores` (slow, for tests)."""
-    return _plan(state, criterion, candidates, refine, guard, reference_scores)
+    return _plan(state, criterion, candidates, refine, guard,
+                 _scorer(reference_scores, horizon, lookahead_scores_reference), horizon)
 
 
-def _plan(state, criterion, candidates, refine, guard, scorer) -> PlanResult:
+def _plan(state, criterion, candidates, refine, guard, scorer, horizon: int = 1) -> PlanResult:
     if not isinstance(state, PlannerState):
         raise InputError("state must be a PlannerState")
     crit = parse_criterion(criterion)
@@ -401,6 +461,8 @@ def _plan(state, criterion, candidates, refine, guard, scorer) -> PlanResult:
     guard = TrapGuard() if guard is None else guard
     if not isinstance(guard, TrapGuard):
         raise InputError("guard must be a TrapGuard")
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= 1000:
+        raise InputError(f"horizon must be an integer in 1..1000, got {horizon!r}")
     headings = candidate_headings(candidates)
     used, sigma_max, info = _guard_setup(state, crit, guard)
     heading, score, scores, n_allowed, fallback = _choose(state, used, headings, guard, sigma_max, scorer, refine)

@@ -32,7 +32,7 @@ from robustloc.errors import ConfigError, InputError
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("graph", "implicit")
-RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget")
+RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "horizon", "max_steps", "covariance_budget")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file")
 
 
@@ -47,6 +47,7 @@ class ServiceConfig:
     candidates: int = 360                   # candidate headings per plan
     refine: bool = True                     # local refinement around the best candidate
     guard: bool = True                      # TrapGuard on uncertainty/posterior criteria
+    horizon: int = 1                        # posterior criteria: steps scored ahead (20 = look-ahead)
     step: float = 0.0                       # m per step; 0 = the scenario's step
     estimator: str = "graph"                # "graph" (iSAM2) or "implicit" (pseudo-linear)
     lag: int = 10                           # fixed-lag window of the graph, updates
@@ -149,7 +150,7 @@ def _validate(c: ServiceConfig) -> None:
         raise ConfigError(f"criterion: {exc}") from exc
     if c.estimator not in ESTIMATORS:
         raise ConfigError(f"estimator must be one of {ESTIMATORS}, got {c.estimator!r}")
-    positive_int = {"candidates": (8, 100_000), "lag": (2, 100_000)}
+    positive_int = {"candidates": (8, 100_000), "lag": (2, 100_000), "horizon": (1, 1000)}
     for name, (lo, hi) in positive_int.items():
         v = getattr(c, name)
         if not lo <= v <= hi:

@@ -649,7 +649,7 @@ class ServiceCore:
                              self.scenario.bearing_std, self.scenario.model_sigma, joint)
         guard = TrapGuard() if self.config.guard else TrapGuard.off()
         result = plan_heading(state, criterion, candidates=self.config.candidates, refine=self.config.refine,
-                              guard=guard)
+                              guard=guard, horizon=self.config.horizon)
         return float(result.heading), result.criterion.key, float(result.score)
 
     def publish_estimate(self) -> None:

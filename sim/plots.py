@@ -15,10 +15,11 @@ import numpy as np
 
 from robustloc.sim.strategies import family
 
-_FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens", "baseline": "Greys"}
+_FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens",
+                   "lookahead": "Purples", "baseline": "Greys"}
 _STYLES = ("-", "--", ":")
 #: strategies whose inter-quartile band is drawn when many are plotted (the paper's pair + ours)
-_BANDED = ("identification-d", "uncertainty-d", "posterior-d")
+_BANDED = ("identification-d", "uncertainty-d", "posterior-d", "lookahead-d")
 
 
 def _colours(strategies) -> dict[str, tuple]:

@@ -44,8 +44,12 @@ STRATEGIES: tuple[str, ...] = (
     "identification-d", "identification-e", "identification-cond",
     "uncertainty-d", "uncertainty-e", "uncertainty-cond",
     "posterior-d", "posterior-a", "posterior-e",
+    "lookahead-d", "lookahead-a", "lookahead-e",
     "random", "straight", "circle",
 )
+#: steps ahead scored by the lookahead-* strategies (posterior criteria after that many
+#: bearings along each candidate heading, graphs.planner.lookahead_scores)
+LOOKAHEAD_HORIZON = 20
 BASELINES = ("random", "straight", "circle")
 
 
@@ -101,11 +105,14 @@ class Strategy:
     """One heading strategy bound to a scenario (see module docstring)."""
 
     def __init__(self, name: str, *, step: float, motion, bearing_std: float, model_sigma: float,
-                 initial_range: float, guard: bool = True, candidates: int = 360, refine: bool = True) -> None:
+                 initial_range: float, guard: bool = True, candidates: int = 360, refine: bool = True,
+                 horizon: int = LOOKAHEAD_HORIZON) -> None:
         if name not in STRATEGIES:
             raise ConfigError(f"unknown strategy {name!r}; use any of {', '.join(STRATEGIES)}")
         self.name = name
-        self.family = family(name)
+        lookahead = name.startswith("lookahead-")
+        self.family = "posterior" if lookahead else family(name)
+        self.horizon = int(horizon) if lookahead else 1
         self.step = float(step)
         self.motion = motion
         self.bearing_std = float(bearing_std)
@@ -113,7 +120,8 @@ class Strategy:
         self.turn_rate = self.step / float(initial_range)   # rad per step, circle baseline
         self.candidates = int(candidates)
         self.refine = bool(refine)
-        self.criterion = parse_criterion(name) if self.family != "baseline" else None
+        self.criterion = (parse_criterion("posterior-" + name.partition("-")[2]) if lookahead
+                          else parse_criterion(name) if self.family != "baseline" else None)
         if self.family in ("uncertainty", "posterior") and guard:
             self.guard = TrapGuard()
         else:
@@ -138,7 +146,8 @@ class Strategy:
         state = PlannerState(positions=know.positions, azimuths=know.azimuths, source=know.source,
                              current=know.current, step=self.step, motion=self.motion,
                              bearing_std=self.bearing_std, model_sigma=self.model_sigma, joint_cov=joint)
-        res = plan_heading(state, crit, candidates=self.candidates, refine=self.refine, guard=guard)
+        res = plan_heading(state, crit, candidates=self.candidates, refine=self.refine, guard=guard,
+                           horizon=self.horizon)
         if mode == "plan" and res.criterion.key != crit.key:
             mode = "warmup"
         return Decision(res.heading, res.score, res.criterion.key, mode)

@@ -237,3 +237,49 @@ def test_guard_prevents_divergence_closed_loop():
           f"guarded: median {np.median(on):.3f} m, max {on.max():.3f} m")
     assert (off > 0.5).sum() >= 10
     assert on.max() < 0.15
+
+
+# --------------------------------------------------------------------------------------
+# look-ahead (horizon > 1) for the posterior family
+# --------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", range(40))
+def test_lookahead_fast_matches_reference(seed):
+    from robustloc.graphs.planner import lookahead_scores, lookahead_scores_reference
+    rng = np.random.default_rng(1000 + seed)
+    k = int(rng.integers(2, 60))
+    src = rng.uniform(-2, 2, 2)
+    pos = src + rng.uniform(0.3, 3.0) * np.stack([np.cos(t := rng.uniform(-np.pi, np.pi, k)), np.sin(t)], 1)
+    az = np.arctan2(src[1] - pos[:, 1], src[0] - pos[:, 0]) + rng.uniform(-0.1, 0.1, k)
+    a = rng.normal(size=(4, 4))
+    joint = a @ a.T * 1e-3 + np.eye(4) * 1e-4
+    state = PlannerState(pos, az, src + rng.normal(0, 0.05, 2), pos[-1], 0.02, MotionNoise(), 0.1, 0.0, joint)
+    h = np.linspace(-np.pi, np.pi, 37)
+    horizon = int(rng.integers(1, 30))
+    fast, ref = lookahead_scores(state, h, horizon), lookahead_scores_reference(state, h, horizon)
+    for name in ("d", "cond", "e", "a"):
+        assert np.allclose(fast[name], ref[name], rtol=1e-9, atol=0), name
+    # and the plans agree
+    p1 = plan_heading(state, "posterior-d", candidates=72, refine=False, guard=TrapGuard.off(), horizon=horizon)
+    from robustloc.graphs.planner import plan_heading_reference
+    p2 = plan_heading_reference(state, "posterior-d", candidates=72, refine=False, guard=TrapGuard.off(),
+                                horizon=horizon)
+    assert p1.heading == p2.heading
+
+
+def test_lookahead_choice_is_best_of_the_horizon_objective_and_bad_horizon_refused():
+    from robustloc.graphs.planner import lookahead_scores_reference
+    src = np.array([0.0, 1.0])
+    pos = np.array([[0.0, 0.0], [0.02, 0.0], [0.04, 0.0]])
+    az = np.arctan2(src[1] - pos[:, 1], src[0] - pos[:, 0])
+    joint = np.diag([1e-8, 1e-8, 0.01, 0.04])
+    state = PlannerState(pos, az, src, pos[-1], 0.01, MotionNoise(), 0.1, 0.0, joint)
+    plan = plan_heading(state, "posterior-d", candidates=120, refine=False, guard=TrapGuard.off(), horizon=40)
+    grid = np.linspace(-np.pi, np.pi, 721)
+    ref = lookahead_scores_reference(state, np.r_[grid, plan.heading], 40)["d"]
+    # no heading on a 0.5 deg grid beats the chosen one by more than the grid's own resolution
+    assert ref[-1] <= ref[:-1].min() * (1 + 1e-3)
+    one = plan_heading(state, "posterior-d", candidates=120, refine=False, guard=TrapGuard.off(), horizon=1)
+    assert lookahead_scores_reference(state, [one.heading], 40)["d"][0] >= ref[-1]
+    with pytest.raises(InputError):
+        plan_heading(state, "posterior-d", horizon=0)
