@@ -7,6 +7,7 @@ import threading
 
 import numpy as np
 import pytest
+import zenoh
 from conftest import wait_until
 
 from robustloc.bridges import keys
@@ -115,9 +116,11 @@ def test_vision_bridge_over_zenoh(zenoh_pair):
     sub = zenoh_pair.b.declare_subscriber(keys.bearing("robustloc", 1), on_bearing)
     dsub = zenoh_pair.b.declare_subscriber(keys.diagnostics("robustloc"),
                                            lambda s: diags.append(Diagnostics.from_bytes(s.payload.to_bytes())))
-    settings = VisionSettings(diagnostics_interval=0.0, to_world=True)
+    settings = VisionSettings(diagnostics_interval=0.0, to_world=True, queue_size=8)   # the burst of 5 fits
     with VisionBridge(zenoh_pair.a, 1, settings=settings) as bridge:
-        pub = zenoh_pair.b.declare_publisher(keys.camera("robustloc", 1))
+        # BLOCK: five ~100 kB frames in a burst must not be dropped by Zenoh's congestion control
+        pub = zenoh_pair.b.declare_publisher(keys.camera("robustloc", 1),
+                                             congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_until(lambda: pub.matching_status.matching, 5.0)
         # rejected frames first: no blob, two blobs, not a frame, other vehicle
         pub.put(encode_frame(render_frame(None, EQUI, rng), FrameMeta(1.0, 1, EQUI)))
