@@ -338,7 +338,7 @@ class _EstimatorBase:
         fresh_from = marks[-lag - 1] if len(marks) > lag else 0
         start = min(fresh_from, self._ba_n)
         if self._ba_pos is None or len(self._ba_pos) < n:
-            cap = max(64, 2 * n)
+            cap = max(64, n + n // 2)
             pos, m = np.empty((cap, 2)), np.empty(cap)
             if self._ba_pos is not None:
                 pos[:self._ba_n], m[:self._ba_n] = self._ba_pos[:self._ba_n], self._ba_m[:self._ba_n]
@@ -473,8 +473,9 @@ class GraphEstimator(_EstimatorBase):
         self._window: dict[int, list[tuple[BearingRecord, int]]] = {}  # pose key -> (rec, factor index)
         self._archive_new: list[tuple[np.ndarray, float, float]] = []   # (u, m, sigma) to add
         self._singles: list[tuple[np.ndarray, float, float, int]] = []  # committed, with factor index
-        # merged archive: (data [(u, m, sigma)], s0 (2,), factor index), one linear factor
-        self._chunk: tuple[np.ndarray, np.ndarray, int] | None = None   # data rows (u_x, u_y, m, sigma)
+        # merged archive: rows (u_x, u_y, m, sigma) and (s0 (2,), factor index) of its one linear factor
+        self._archive_rows: _Rows | None = None
+        self._chunk: tuple[np.ndarray, int] | None = None
         self._source: np.ndarray | None = None
         self._source_cov: np.ndarray | None = None
         self.last_failure = ""
@@ -689,19 +690,22 @@ class GraphEstimator(_EstimatorBase):
             # time, so the source's Python factors are relinearised rarely, not every update)
             s_now = self._source if self._source is not None else np.asarray(initial, dtype=float)
             merging = len(self._singles) + len(self._archive_new) >= ARCHIVE_CHUNK
-            stale = self._chunk is not None and np.hypot(*(self._chunk[1] - s_now)) > self.config.relinearize_threshold
+            stale = self._chunk is not None and np.hypot(*(self._chunk[0] - s_now)) > self.config.relinearize_threshold
             if merging or stale:
-                data = self._chunk[0] if self._chunk is not None else np.zeros((0, 4))
                 if merging:
                     merged = len(self._singles)
                     removals.extend(sg[3] for sg in self._singles)
                     rows = [(sg[0][0], sg[0][1], sg[1], sg[2]) for sg in self._singles]
                     rows += [(a[0][0], a[0][1], a[1], a[2]) for a in self._archive_new]
-                    data = np.vstack([data, np.array(rows)])
+                    for row in rows:   # in place, amortised O(1) a row (a failed commit rebuilds all)
+                        if self._archive_rows is None:
+                            self._archive_rows = _Rows(np.array(row, dtype=float))
+                        else:
+                            self._archive_rows.append(row)
                 if self._chunk is not None:
-                    removals.append(self._chunk[2])
-                graph.add(self._linear_chunk(data, s_now))
-                tags.append(("chunk", data, s_now.copy()))
+                    removals.append(self._chunk[1])
+                graph.add(self._linear_chunk(self._archive_rows.array, s_now))
+                tags.append(("chunk", s_now.copy()))
             for data in ([] if merging else self._archive_new):
                 graph.add(self._archive_factor([data], summarised=False))
                 tags.append(("single", data))
@@ -729,7 +733,7 @@ class GraphEstimator(_EstimatorBase):
             elif tag[0] == "single":
                 new_singles.append((*tag[1], idx))
             elif tag[0] == "chunk":
-                self._chunk = (tag[1], tag[2], idx)
+                self._chunk = (tag[1], idx)
         if merged:
             self._singles = self._singles[merged:]
         self._singles.extend(new_singles)
@@ -757,7 +761,7 @@ class GraphEstimator(_EstimatorBase):
         self._smoother = self._new_smoother()
         self._pending, self._values = [], gtsam.Values()
         self._window, self._pose_tick = {}, {}
-        self._archive_new, self._singles, self._chunk = [], [], None
+        self._archive_new, self._singles, self._chunk, self._archive_rows = [], [], None, None
         self._pending_on = {}
         self._entered = False
         self._source = self._source_cov = None
@@ -827,7 +831,7 @@ class GraphEstimator(_EstimatorBase):
 
     @property
     def archived_bearings(self) -> int:
-        return (len(self._chunk[0]) if self._chunk is not None else 0) + len(self._singles)
+        return (len(self._archive_rows) if self._archive_rows is not None else 0) + len(self._singles)
 
     def joint_covariance(self, vehicle: int) -> np.ndarray | None:
         """(4, 4) joint covariance of (u_K, s) in the world frame, from iSAM2.

@@ -58,7 +58,7 @@ POSITION_ONLY_MASK = 3580
 MISSION_STATES = ("idle", "running", "paused", "stopped", "completed")
 MAX_REJECTIONS = 50
 FUTURE_TOLERANCE = 5.0  # s a bearing may lead the vehicle's newest telemetry before it is refused
-DUPLICATE_MEMORY = 65_536  # accepted-bearing keys kept per vehicle for the duplicate check
+DUPLICATE_MEMORY = 8_192  # accepted-bearing keys kept per vehicle for the duplicate check
 HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
 MAX_EARLY = 256         # bearings kept per vehicle before its first position
 MIN_MOVE = 1e-3         # fraction of a step below which telemetry jitter is not a move (no odometry)
@@ -148,7 +148,7 @@ class VehicleState:
     def remember(self, key: tuple, t: float, window: float) -> None:
         """Record an accepted bearing's key for the duplicate check; forget those older
         than the reorder window (refused as out of order anyway) and, past
-        DUPLICATE_MEMORY keys, the oldest (far more than the 1 024 samples a publisher's
+        DUPLICATE_MEMORY keys, the oldest (8x the 1 024 samples a publisher's
         cache can re-deliver), so memory stays bounded at any bearing rate."""
         self.accepted[hash(key)] = t
         if len(self.accepted) > DUPLICATE_MEMORY:
@@ -595,9 +595,10 @@ class ServiceCore:
         return plan
 
     def _act(self, vs: VehicleState, plan: Plan, now: float) -> None:
-        """Publish a journaled plan and command the vehicle."""
-        self.out.publish("plan", plan.to_bytes())
+        """Command the vehicle with a journaled plan, then publish it (the target first:
+        it is what the loop latency is made of)."""
         self._send_target(vs, now)
+        self.out.publish("plan", plan.to_bytes())
 
     def _plan_and_send(self, vs: VehicleState, now: float) -> None:
         if not self._can_plan(vs):

@@ -185,7 +185,8 @@ def test_heartbeat_lost_5s_service_stops_commanding_failsafe_holds_then_resumes(
             # the service: no vehicle heartbeat for heartbeat_timeout -> lost, commanding stopped
             assert wait_until(lambda: svc.core.vehicles[1].link == "lost", 5)
             t_lost = time.monotonic()
-            assert 2.5 <= t_lost - t0 <= 4.5
+            # lost = last heartbeat (0..1 s before the stall, they come at 1 Hz) + 3 s, plus a tick
+            assert 1.9 <= t_lost - t0 <= 4.5
             assert svc.core.health(worker_alive=True)["vehicles_lost"] == [1]
             n_targets = len(rig.targets)
             time.sleep(max(0.0, t0 + 5.0 - time.monotonic()))   # the fault lasts 5 s: a scenario, not a wait
