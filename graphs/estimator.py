@@ -230,7 +230,6 @@ class BearingLog:
 class _VehicleTrack:
     def __init__(self, start: np.ndarray) -> None:
         self.poses = _Rows(start)       # latest estimate of each pose (x, y, theta)
-        self.dead_reckoned = [start[:2].copy()]
         self.steps: list[tuple[np.ndarray, float]] = []  # (displacement, heading) per step
 
     @property
@@ -285,7 +284,6 @@ class _EstimatorBase:
             raise InputError(f"zero-length step for vehicle {vehicle}: {r:.3g} m")
         h = math.atan2(d[1], d[0]) if heading is None else check_angle(heading, "heading")
         tr.steps.append((d, h))
-        tr.dead_reckoned.append(tr.dead_reckoned[-1] + d)
         prev = tr.poses[-1]
         tr.poses.append(np.r_[prev[:2] + d, h])
         self._on_odometry(vehicle, tr.last, d, h)
@@ -546,39 +544,27 @@ class GraphEstimator(_EstimatorBase):
         self._archive_new.append((np.asarray(pose[:2], dtype=float).copy(), float(m), math.sqrt(var)))
 
     @staticmethod
-    def _archive_factor(data: list, summarised: bool) -> gtsam.CustomFactor:
-        """A unary factor on the source over archived bearings ``data = [(u, m, sigma), ...]``.
-
-        One bearing (``summarised=False``): its exact 1-row azimuth residual. A merged chunk
-        (``summarised=True``): the C-row whitened residual ``r`` and Jacobian ``J`` reduced
-        by a thin QR ``J = Q R`` to the 2-row factor ``(Q^T r, R)``, which gives the same
-        Gauss-Newton normal equations (``R^T R = J^T J``, ``R^T Q^T r = J^T r``) at every
-        linearisation point, so iSAM2 eliminates 2 rows per chunk instead of C.
-        Error-only calls (IncrementalFixedLagSmoother reports the whole graph's error
-        every update; Gauss-Newton never uses it) return the value of the last
-        linearisation instead of redoing the work. Dogleg's trust-region ratio would see
-        both shortcuts, hence Gauss-Newton by default.
+    def _archive_factor(data: tuple[np.ndarray, float, float]) -> gtsam.CustomFactor:
+        """One archived bearing ``(u, m, sigma)`` as a unary factor on the source: its exact
+        1-row azimuth residual with the pose fixed at ``u``. Error-only calls
+        (IncrementalFixedLagSmoother reports the whole graph's error every update;
+        Gauss-Newton never uses it) return the value of the last linearisation.
         """
-        u = np.array([d[0] for d in data])
-        m = np.array([d[1] for d in data])
-        sig = np.array([d[2] for d in data])
-        noise = gtsam.noiseModel.Unit.Create(2) if summarised else gtsam.noiseModel.Diagonal.Sigmas(sig)
+        u, m, sig = np.asarray(data[0], dtype=float), float(data[1]), float(data[2])
+        noise = gtsam.noiseModel.Isotropic.Sigma(1, sig)
         last = [None]
 
         def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
             if jacobians is None and last[0] is not None:
                 return last[0]
             d = values.atPoint2(SOURCE_KEY) - u
-            e = np.arctan2(d[:, 1], d[:, 0]) - m
-            e = e - 2.0 * np.pi * np.floor((e + np.pi) / (2.0 * np.pi))
-            jac = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.sum(d * d, axis=1)[:, None]
-            if summarised:
-                q, r = np.linalg.qr(jac / sig[:, None])
-                jac, e = r, q.T @ (e / sig)
+            rho2 = d[0] * d[0] + d[1] * d[1]
+            e = math.atan2(d[1], d[0]) - m
+            e = e - 2.0 * math.pi * math.floor((e + math.pi) / (2.0 * math.pi))
             if jacobians is not None:
-                jacobians[0] = jac
-            last[0] = e
-            return e
+                jacobians[0] = np.array([[-d[1] / rho2, d[0] / rho2]])
+            last[0] = np.array([e])
+            return last[0]
 
         return gtsam.CustomFactor(noise, [SOURCE_KEY], error)
 
@@ -707,7 +693,7 @@ class GraphEstimator(_EstimatorBase):
                 graph.add(self._linear_chunk(self._archive_rows.array, s_now))
                 tags.append(("chunk", s_now.copy()))
             for data in ([] if merging else self._archive_new):
-                graph.add(self._archive_factor([data], summarised=False))
+                graph.add(self._archive_factor(data))
                 tags.append(("single", data))
         try:
             self._smoother.update(graph, values, stamps, removals)
