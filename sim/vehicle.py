@@ -1074,7 +1074,9 @@ class SitlVehicle:
             bearing_pub = zenoh.ext.declare_advanced_publisher(
                 self.session, keys.bearing(cfg.prefix, cfg.vehicle), cache=zenoh.ext.CacheConfig(BEARING_CACHE),
                 sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=0.5), publisher_detection=True)
-            truth_pub = self.session.declare_publisher(keys.sim_truth(cfg.prefix))
+            # truth is for evaluation: never dropped behind a large camera frame (BLOCK)
+            truth_pub = self.session.declare_publisher(keys.sim_truth(cfg.prefix),
+                                                       congestion_control=zenoh.CongestionControl.BLOCK)
             self._publishers += [bearing_pub, truth_pub]
             # liveliness token: <prefix>/liveliness/vehicle/<id> is alive while the SITL runs
             self._publishers.append(self.session.liveliness().declare_token(
