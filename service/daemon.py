@@ -175,12 +175,16 @@ class Service:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    def snapshot(self) -> dict[str, Any]:
+        """The latest ``service/state`` snapshot (a copy; refreshed by the worker, no GTSAM)."""
+        with self._snapshot_lock:
+            return dict(self._state)
+
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the mission is completed or stopped (True) or ``timeout`` s pass."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while not self._stop.is_set():
-            with self._snapshot_lock:
-                state = self._state.get("mission", {}).get("state")
+            state = self.snapshot().get("mission", {}).get("state")
             if state in ("completed", "stopped"):
                 return True
             if deadline is not None and time.monotonic() > deadline:

@@ -153,8 +153,7 @@ def run_demo_mission(opts: DemoOptions) -> DemoResult:
                 done_steps = 0
                 while time.monotonic() < deadline:
                     finished = svc.wait(timeout=0.1)
-                    with svc._snapshot_lock:
-                        mission = dict(svc._state.get("mission", {}))
+                    mission = dict(svc.snapshot().get("mission", {}))
                     steps = sum(mission.get("steps", {}).values()) if mission else 0
                     if bar is not None and steps > done_steps:
                         bar.update(steps - done_steps)
@@ -163,8 +162,7 @@ def run_demo_mission(opts: DemoOptions) -> DemoResult:
                         break
                     if svc.error is not None:
                         raise RobustlocError(f"service worker died: {svc.error}")
-                with svc._snapshot_lock:
-                    state = dict(svc._state)
+                state = svc.snapshot()
         if bridge is not None:
             bridge.close()
         for s in subs:
