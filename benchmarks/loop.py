@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from robustloc.bridges import keys
-from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.bridges.mavlink_link import MavlinkLink, new_mavlink
 from robustloc.bridges.messages import Bearing, Estimate
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.graphs.models import azimuth, wrap_angle
@@ -58,7 +58,9 @@ class FakeVehicle:
     def __init__(self, session, prefix: str = "robustloc") -> None:
         self.link = MavlinkLink(session, 1, side="vehicle", prefix=prefix, source_system=1, source_component=1)
         self.targets: queue.Queue = queue.Queue()
-        self.link.add_callback(self._on_msg)
+        # the clock stops when the frame arrives on mavlink/in (raw sample), then it is decoded
+        self.parser = new_mavlink(255, 0)
+        self.raw_sub = session.declare_subscriber(keys.mavlink_in(prefix, 1), self._on_frame)
         self.bearing_pub = session.declare_publisher(keys.bearing(prefix, 1))
         self.t_ms = 0
         self.rng = np.random.default_rng(7)
@@ -66,9 +68,11 @@ class FakeVehicle:
         self._hb = threading.Thread(target=self._heartbeats, daemon=True)
         self._hb.start()
 
-    def _on_msg(self, msg) -> None:
-        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-            self.targets.put((time.perf_counter(), float(msg.x), float(msg.y)))
+    def _on_frame(self, sample) -> None:
+        t = time.perf_counter()
+        for msg in self.parser.parse_buffer(sample.payload.to_bytes()) or []:
+            if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                self.targets.put((t, float(msg.x), float(msg.y)))
 
     def _heartbeats(self) -> None:
         while not self._stop.is_set():
@@ -90,6 +94,7 @@ class FakeVehicle:
         self._stop.set()
         self._hb.join(2)
         self.bearing_pub.undeclare()
+        self.raw_sub.undeclare()
         self.link.close()
 
 
@@ -182,9 +187,10 @@ def run(steps: int, rate: float, warmup: int) -> dict:
     upd = np.array([t.get("update_ms", math.nan) for t in tail])
     plan = np.array([t.get("plan_ms", math.nan) for t in tail])
     jrn = np.array([t.get("journal_ms", math.nan) for t in tail])
+    extra = {k: np.array([t.get(k, math.nan) for t in tail]) for k in ("ingest_ms", "journal_ms", "compute_ms", "flush_ms", "service_ms")}
     lat = np.array(lat)
     p = lambda v, q: float(np.percentile(v, q))  # noqa: E731
-    return {"lat": lat, "ping": ping, "comp": upd + plan, "plan": plan, "upd": upd, "jrn": jrn, "bearings": bearings,
+    return {"lat": lat, "ping": ping, "comp": upd + plan, "plan": plan, "upd": upd, "jrn": jrn, **extra, "bearings": bearings,
             "p": p}
 
 
@@ -202,7 +208,11 @@ def main() -> None:
     for name, v in (("loop (bearing -> target)", r["lat"]), ("zenoh ping/pong", r["ping"]),
                     ("service: estimator update", r["upd"]), ("service: planning", r["plan"]),
                     ("service: update + plan", r["comp"]),
-                    ("service: journal commit", r["jrn"])):
+                    ("service: journal write", r["journal_ms"]),
+                    ("service: compute", r["compute_ms"]),
+                    ("service: flush (both)", r["flush_ms"]),
+                    ("service: input -> worker", r["ingest_ms"]),
+                    ("service: input -> target", r["service_ms"])):
         print(f"{name:<28}{p(v, 50):>9.3f}{p(v, 99):>9.3f}{v.max():>9.3f}")
     overhead = p(r["lat"], 50) - p(r["ping"], 50) - p(r["comp"], 50)
     print(f"overhead beyond ping + update + plan at p50: {overhead:.3f} ms")

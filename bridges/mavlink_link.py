@@ -58,6 +58,9 @@ class MavlinkLink:
     source_system / source_component: ids put in frames this link sends.
     dialect: pymavlink v20 dialect name. signing: optional :class:`SigningConfig`.
     queue_size: bound of the inbound and recv queues (oldest recv entry dropped when full).
+    inline: decode on the Zenoh thread and call the callbacks there, skipping the link's
+    worker (one thread handoff less per frame); only for callbacks that just hand off,
+    like the service's enqueue.
     """
 
     COUNTERS = ("received", "sent", "sent_raw", BAD_CRC, BAD_SIGNATURE, UNSIGNED_REJECTED, UNKNOWN_ID,
@@ -75,6 +78,7 @@ class MavlinkLink:
         dialect: str = "ardupilotmega",
         signing: SigningConfig | None = None,
         queue_size: int = 1000,
+        inline: bool = False,
     ) -> None:
         if side not in SIDES:
             raise InputError(f"side must be one of {SIDES}, got {side!r}")
@@ -100,6 +104,8 @@ class MavlinkLink:
         self._messages: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
         self._closed = threading.Event()
         self._matched = threading.Event()
+        self._inline = bool(inline)
+        self._rx_lock = threading.Lock()
 
         try:
             self._publisher = session.declare_publisher(self.tx_key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
@@ -259,6 +265,11 @@ class MavlinkLink:
             self._matched.clear()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        if self._inline:   # decode here and call back at once (callbacks must only hand off)
+            with self._rx_lock:
+                if not self._closed.is_set():
+                    self._handle(sample.payload.to_bytes())
+            return
         # Zenoh thread: copy the bytes and return
         try:
             self._inbox.put_nowait(sample.payload.to_bytes())

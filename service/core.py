@@ -48,7 +48,7 @@ from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import azimuth, azimuth_gradient, wrap_angle
 from robustloc.graphs.planner import PlannerState, plan_heading
 from robustloc.service.config import ServiceConfig
-from robustloc.service.journal import Journal, JournalEvent
+from robustloc.service.journal import Journal, JournalError, JournalEvent
 
 log = logging.getLogger(__name__)
 
@@ -211,6 +211,7 @@ class ServiceCore:
         self.last_update_wall: float | None = None
         self.started_wall = clock()
         self._staged: list[tuple[str, int | None, dict]] = []
+        self._received: float | None = None   # perf_counter of the first input of the coming step
         self.counter_sources: list = []   # callables -> {name: count}, merged into diagnostics
         self._restore()
         if self.mission == "idle" and config.autostart:
@@ -224,6 +225,10 @@ class ServiceCore:
         if not events:
             self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "start"})
             return
+        plan_from: dict[str, list[float]] = {}   # planning inputs of the last update ...
+        planned: set[int] = set()                # ... and the vehicles planned after it
+        completing: list[VehicleState] = []      # vehicles whose step the next update completes
+        completed: list[VehicleState] = []       # ... and those the last update completed
         for ev in events:
             p = ev.payload
             if ev.kind == "config":
@@ -241,6 +246,7 @@ class ServiceCore:
                 vs.target, vs.heading = tuple(p["target"][:2]), p["heading"]
                 vs.phase, vs.plan_time = "moving", float(p["time"])
                 self.last_plan[v] = Plan.from_dict(p)
+                planned.add(v)
                 continue
             try:
                 snap = apply_event(self.est, ev)
@@ -249,6 +255,9 @@ class ServiceCore:
                 continue
             if snap is not None:
                 self.snapshot = snap
+            if ev.kind == "update":
+                plan_from, planned = p.get("plan_from", {}), set()
+                completed, completing = completing, []
             if vs is None:
                 continue
             if ev.kind == "vehicle":
@@ -263,12 +272,41 @@ class ServiceCore:
                 if p.get("completes_step"):
                     vs.steps += 1
                     vs.phase, vs.target, vs.plan_time = "idle", None, None
+                    completing.append(vs)
         for vs in self.vehicles.values():
             if self.config.max_steps and vs.steps >= self.config.max_steps:
                 vs.phase = "done"
+        if plan_from and not planned:
+            self._replan(plan_from, completed)
         self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "restart"})
         log.info("restored from journal %s: %d events, %d bearings, mission %s", self.journal.path,
                  len(events), len(self.est.bearings), self.mission)
+
+    def _replan(self, plan_from: dict[str, list[float]], completed: list["VehicleState"]) -> None:
+        """The journal ends with an update whose plans were not yet written (they are
+        deferred, see :meth:`flush`) although the targets may have been sent: make the
+        same decisions again from the same inputs (budgets, then each vehicle in turn
+        from the telemetry sample journaled with the update) and journal them."""
+        if self.mission != "running":
+            return
+        for vs in completed:
+            self._check_budgets(vs)
+        plans = []
+        for vs in self.vehicles.values():
+            sample = plan_from.get(str(vs.vehicle))
+            if sample is None or vs.phase != "idle" or self.mission != "running":
+                continue
+            vs.telemetry.append(tuple(float(c) for c in sample))
+            try:
+                plan = self._decide(vs)
+            finally:
+                vs.telemetry.clear()   # live telemetry only from the vehicle
+            vs.plan_time = plan.time
+            plans.append(("plan", vs.vehicle, plan.to_dict()))
+        if plans:
+            self.journal.append_many(plans)
+            self.counters["restore.replanned"] += len(plans)
+            log.info("restore: recomputed %d plan(s) of the last update", len(plans))
 
     def _set_mission(self, state: str, reason: str) -> None:
         self.journal.append("mission", {"state": state, "reason": reason})
@@ -296,8 +334,13 @@ class ServiceCore:
             log.warning("cannot publish diagnostics: %s", exc)
 
     # -- inputs ----------------------------------------------------------------------
-    def handle_bearing_payload(self, key_vehicle: int | None, payload: bytes, now: float) -> None:
-        """A sample on ``<prefix>/<vehicle>/bearing``: decode, check, hold or process."""
+    def handle_bearing_payload(self, key_vehicle: int | None, payload: bytes, now: float,
+                               received: float | None = None) -> None:
+        """A sample on ``<prefix>/<vehicle>/bearing``: decode, check, hold or process.
+        ``received``: ``time.perf_counter()`` when the transport delivered it (for the
+        ``ingest_ms`` / ``service_ms`` timings of the step it starts)."""
+        if received is not None and self._received is None:
+            self._received = received
         if len(payload) > MAX_PAYLOAD:
             self.reject("bearing", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
             return
@@ -395,16 +438,63 @@ class ServiceCore:
         vs.remember((b.time, b.azimuth), b.time, self.config.reorder_window)
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
 
+    def _plan_from(self) -> dict[str, list[float]]:
+        """The vehicles that will be planned after the coming update (idle or completing a
+        step, ready, mission running) and the telemetry sample each plans from: journaled
+        with the update, they make the plans a function of the journal (:meth:`_replan`)."""
+        if self.mission != "running":
+            return {}
+        return {str(vs.vehicle): list(vs.telemetry[-1]) for vs in self.vehicles.values()
+                if vs.phase in ("idle", "completing") and vs.link == "ready" and vs.telemetry}
+
     def flush(self, now: float) -> None:
-        """Apply the staged events and run one estimator update, plan every idle vehicle
-        (in turn, each seeing the others' pending moves), then make events, the update
-        marker and the plans durable in *one* transaction (one fsync per step), and only
-        then publish and command. A crash before the commit leaves no trace outside."""
+        """Apply the staged events, run one estimator update, plan every idle vehicle (in
+        turn, each seeing the others' pending moves), and only then publish and command.
+
+        Write-ahead with the fsync off the critical path: the staged events and the update
+        marker (with the planning inputs, :meth:`_plan_from`) are made durable on the
+        journal's writer thread *while* the estimator and the planner compute here
+        (:meth:`Journal.append_many_async`); nothing is sent before they are durable.
+        The plans are deferred into the next transaction: they are a function of what is
+        already durable, and a restart that finds them missing recomputes them
+        (:meth:`_replan`). A crash before the write leaves no trace outside."""
         if not self._staged:
             return
+        received, self._received = self._received, None
+        t0 = time.perf_counter()
+        if received is not None:
+            self.timings["ingest_ms"] = 1e3 * (t0 - received)
         staged, self._staged = self._staged, []
         n_bearings = sum(1 for kind, _v, _e in staged if kind == "bearing")
-        batch = staged + [("update", None, {"bearings": n_bearings})]
+        marker: dict[str, Any] = {"bearings": n_bearings}
+        plan_from = self._plan_from()
+        if plan_from:
+            marker["plan_from"] = plan_from
+        batch = staged + [("update", None, marker)]
+        t_sub = time.perf_counter()
+        durable = self.journal.append_many_async(batch)
+        durable.add_done_callback(lambda _f: self.timings.__setitem__("journal_ms", 1e3 * (time.perf_counter() - t_sub)))
+        snap, refused, decisions = self._compute(batch, now)
+        seqs = durable.result()
+        self.timings["flush_ms"] = 1e3 * (time.perf_counter() - t0)
+        for vs, _plan in decisions:   # targets first: they are what the loop latency is made of
+            self._send_target(vs, now)
+        if decisions and received is not None:
+            self.timings["service_ms"] = 1e3 * (time.perf_counter() - received)
+        if decisions:
+            self.journal.defer([("plan", vs.vehicle, p.to_dict()) for vs, p in decisions])
+        for i, why in refused:
+            self.reject("estimator", f"refused journal #{seqs[i]}: {why}", publish=False)
+        if snap is not None and snap.failure:
+            self.counters["estimator.failures"] += 1
+            self.reject("estimator", snap.failure, publish=False)
+        for _vs, plan in decisions:
+            self.out.publish("plan", plan.to_bytes())
+        self.publish_estimate()
+
+    def _compute(self, batch: list[tuple[str, int | None, dict]], now: float):
+        """The step's computation (no output): apply ``batch``, update, complete steps,
+        check budgets, decide. Returns (snapshot, refused [(index, why)], decisions)."""
         t0 = time.perf_counter()
         snap = None
         completed: list[VehicleState] = []
@@ -430,19 +520,11 @@ class ServiceCore:
         for vs in completed:
             vs.steps += 1
             vs.phase, vs.target, vs.arrival_time = "idle", None, None
+        for vs in completed:
             self._check_budgets(vs)
         decisions = [(vs, self._decide(vs)) for vs in self.vehicles.values() if self._can_plan(vs)]
-        t1 = time.perf_counter()
-        seqs = self.journal.append_many(batch + [("plan", vs.vehicle, p.to_dict()) for vs, p in decisions])
-        self.timings["journal_ms"] = 1e3 * (time.perf_counter() - t1)
-        for i, why in refused:
-            self.reject("estimator", f"refused journal #{seqs[i]}: {why}", publish=False)
-        if snap is not None and snap.failure:
-            self.counters["estimator.failures"] += 1
-            self.reject("estimator", snap.failure, publish=False)
-        for vs, plan in decisions:
-            self._act(vs, plan, now)
-        self.publish_estimate()
+        self.timings["compute_ms"] = 1e3 * (time.perf_counter() - t0)
+        return snap, refused, decisions
 
     def handle_mavlink(self, vehicle: int, msg: Any, now: float) -> None:
         vs = self.vehicles.get(vehicle)
@@ -764,6 +846,8 @@ class ServiceCore:
                     raise ConfigError(usage)
                 return {"ok": True, "mission": self.mission_command(cmd)}
             return {"ok": False, "error": f"unknown queryable {name}"}
+        except JournalError:
+            raise   # not a refused request: the service cannot go on (fail-stop)
         except RobustlocError as exc:
             return {"ok": False, "error": str(exc)}
 

@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
+import sys
 import threading
 import time
 from typing import Any
@@ -35,7 +37,7 @@ from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.errors import RobustlocError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
-from robustloc.service.journal import Journal
+from robustloc.service.journal import Journal, JournalError
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +45,8 @@ WORKER_TICK = 0.05       # s between periodic checks
 WATCHDOG = 2.0           # s: heartbeat stops if the worker has not looped for this long
 MAX_QUEUE = 20_000       # inputs waiting for the worker (bounded memory)
 ENQUEUE_BLOCK = 2.0      # s a callback may wait for room before a sample is dropped
+SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
+SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
 
 
 def zenoh_settings(config: ServiceConfig) -> ZenohSettings:
@@ -88,6 +92,8 @@ class Service:
         self._threads: list[threading.Thread] = []
         self.dropped = 0
         self.error: BaseException | None = None
+        self._switch_interval: float | None = None
+        self._refreshed = -math.inf
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Service":
@@ -100,7 +106,7 @@ class Service:
                 signing = SigningConfig(key_file=self.config.signing_key)
             for v in self.config.vehicles:
                 link = MavlinkLink(self.session, v, side="gcs", prefix=p, source_system=self.config.system_id,
-                                   source_component=self.config.component_id, signing=signing)
+                                   source_component=self.config.component_id, signing=signing, inline=True)
                 link.add_callback(lambda msg, v=v: self._enqueue(("mavlink", v, msg)))
                 self.links[v] = link
             for topic, key in (("estimate", keys.estimate(p)), ("plan", keys.plan(p)),
@@ -123,6 +129,13 @@ class Service:
             self._teardown()
             raise
         self._refresh_snapshots()
+        # the journal's writer and the Zenoh callbacks need the GIL for a few microseconds
+        # while the worker computes; with Python's default 5 ms interval they would wait for
+        # the whole update (the fsync would no longer overlap it), so the process switches
+        # at 0.2 ms while a service runs (restored by stop())
+        if self._switch_interval is None:
+            self._switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL))
         for target, name in ((self._work, "service-worker"), (self._heartbeat, "service-heartbeat")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -138,6 +151,9 @@ class Service:
             t.join(timeout)
         self._threads = []
         self._teardown()
+        if self._switch_interval is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
 
     def _teardown(self) -> None:
         for q in self._queryables + self._subs:
@@ -210,7 +226,7 @@ class Service:
             vehicle = int(parts[-2])
         except (ValueError, IndexError):
             vehicle = -1
-        self._enqueue(("bearing", vehicle, sample.payload.to_bytes()))
+        self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter()))
 
     def _on_query(self, name: str, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -234,6 +250,8 @@ class Service:
                     item = self._queue.get(timeout=WORKER_TICK)
                 except queue.Empty:
                     item = None
+                    # quiet for a tick: write the deferred plans now rather than with the next step
+                    core.journal.flush_deferred()
                 now = time.monotonic()
                 if item is not None:
                     self._handle(core, item, now)
@@ -245,7 +263,9 @@ class Service:
                             break
                         self._handle(core, item, time.monotonic())
                 core.tick(time.monotonic())
-                self._refresh_snapshots()
+                # inputs first: the snapshot waits for a quiet moment (at most SNAPSHOT_AGE s)
+                if self._queue.empty() or time.monotonic() - self._refreshed > SNAPSHOT_AGE:
+                    self._refresh_snapshots()
         except BaseException as exc:  # noqa: BLE001 - reported, then the heartbeat stops
             self.error = exc
             log.exception("service worker died: %s", exc)
@@ -256,11 +276,13 @@ class Service:
         kind = item[0]
         try:
             if kind == "bearing":
-                core.handle_bearing_payload(item[1], item[2], now)
+                core.handle_bearing_payload(item[1], item[2], now, received=item[3])
             elif kind == "mavlink":
                 core.handle_mavlink(item[1], item[2], now)
             elif kind == "query":
                 self._answer(core, item[1], item[2], item[3])
+        except JournalError:
+            raise   # fail-stop: nothing more is accepted or commanded, the heartbeat stops
         except RobustlocError as exc:
             core.reject(kind, str(exc))
 
@@ -289,6 +311,7 @@ class Service:
         health = core.health(worker_alive=True)
         with self._snapshot_lock:
             self._state, self._health = state, health
+        self._refreshed = time.monotonic()
 
     # -- heartbeat -----------------------------------------------------------------------
     def _heartbeat(self) -> None:

@@ -9,6 +9,10 @@ Table ``events(seq INTEGER PRIMARY KEY, kind TEXT, vehicle INTEGER, payload TEXT
 wall REAL)``; kinds: ``config``, ``vehicle``, ``odometry``, ``bearing``, ``update`` (the estimator
 ran one update over the events since the previous one), ``plan``, ``mission``.
 Bursts are group-committed (:meth:`Journal.append_many`: one transaction, one fsync).
+:meth:`Journal.append_many_async` hands a transaction to the journal's writer
+thread, so the service computes while the disk syncs (and sends nothing before it is
+done); :meth:`Journal.defer` queues rows that may lag (plans, which the
+journal's earlier events determine) into the next transaction.
 """
 
 from __future__ import annotations
@@ -17,12 +21,13 @@ import json
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
-from robustloc.errors import ConfigError
+from robustloc.errors import ConfigError, RobustlocError
 
 KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission")
 SCHEMA = """
@@ -46,8 +51,23 @@ class JournalEvent:
     wall: float
 
 
+class JournalError(RobustlocError):
+    """The journal could not make a transaction durable (disk full, I/O error): nothing
+    of that transaction counts as written, and the service must not act on it."""
+
+
+Row = tuple[str, "int | None", str]
+T = TypeVar("T")
+INSERT = "INSERT INTO events(kind, vehicle, payload, wall) VALUES "
+ONE_STATEMENT = 1000   # rows up to which a transaction is one multi-row INSERT (autocommit)
+
+
 class Journal:
-    """Append-only event log on a real SQLite file (context manager)."""
+    """Append-only event log on a real SQLite file (context manager).
+
+    Every database operation runs, in call order, on the journal's own writer thread, so
+    :meth:`append_many_async` can return at once and later calls still land after it.
+    """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -55,6 +75,18 @@ class Journal:
             raise ConfigError(f"journal path {self.path} is a directory")
         if not self.path.parent.exists():
             raise ConfigError(f"journal directory {self.path.parent} does not exist")
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal-writer")
+        self._db: sqlite3.Connection | None = None
+        try:
+            self._run(self._open)
+        except BaseException:
+            self._writer.shutdown(wait=True)
+            raise
+        self._deferred: list[Row] = []     # rows written at the start of the next transaction
+        self._defer_lock = threading.Lock()
+        self.appended = 0
+
+    def _open(self) -> None:
         try:
             self._db = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False)
             self._db.execute("PRAGMA journal_mode=WAL")
@@ -62,64 +94,152 @@ class Journal:
             self._db.executescript(SCHEMA)
         except sqlite3.Error as exc:
             raise ConfigError(f"cannot open journal {self.path}: {exc}") from exc
-        self._lock = threading.Lock()
-        self.appended = 0
+
+    def _run(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run ``fn`` on the writer thread after everything submitted before; its result."""
+        return self._submit(fn, *args).result()
+
+    def _submit(self, fn: Callable[..., T], *args: Any) -> "Future[T]":
+        try:
+            return self._writer.submit(fn, *args)
+        except RuntimeError as exc:   # shut down
+            raise JournalError(f"journal {self.path} is closed") from exc
+
+    # -- writing -------------------------------------------------------------------------
+    @staticmethod
+    def _row(kind: str, vehicle: int | None, payload: dict[str, Any]) -> Row:
+        if kind not in KINDS:
+            raise ValueError(f"unknown journal kind {kind!r}")
+        return (kind, vehicle, json.dumps(payload, sort_keys=True, allow_nan=False, separators=(",", ":")))
 
     def append(self, kind: str, payload: dict[str, Any], vehicle: int | None = None) -> int:
         """Write one event durably and return its sequence number."""
-        if kind not in KINDS:
-            raise ValueError(f"unknown journal kind {kind!r}")
-        text = json.dumps(payload, sort_keys=True, allow_nan=False, separators=(",", ":"))
-        with self._lock:
-            cur = self._db.execute("INSERT INTO events(kind, vehicle, payload, wall) VALUES (?, ?, ?, ?)",
-                                   (kind, vehicle, text, time.time()))
-            self.appended += 1
-            return int(cur.lastrowid)
+        return self.append_many([(kind, vehicle, payload)])[0]
 
     def append_many(self, items: list[tuple[str, int | None, dict[str, Any]]]) -> list[int]:
         """Write ``(kind, vehicle, payload)`` events in one durable transaction; their seqs."""
-        rows = []
-        for kind, vehicle, payload in items:
-            if kind not in KINDS:
-                raise ValueError(f"unknown journal kind {kind!r}")
-            rows.append((kind, vehicle, json.dumps(payload, sort_keys=True, allow_nan=False, separators=(",", ":"))))
-        now = time.time()
-        seqs = []
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                for kind, vehicle, text in rows:
-                    cur = self._db.execute("INSERT INTO events(kind, vehicle, payload, wall) VALUES (?, ?, ?, ?)",
-                                           (kind, vehicle, text, now))
-                    seqs.append(int(cur.lastrowid))
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
-            self.appended += len(rows)
-        return seqs
+        return self.append_many_async(items).result()
 
+    def append_many_async(self, items: list[tuple[str, int | None, dict[str, Any]]]) -> "Future[list[int]]":
+        """Hand ``items`` (one transaction) to the writer thread and return at once: a
+        future of their seqs, done once they are durable (JournalError if they cannot be).
+        The caller computes meanwhile and must not act on the events before the future is
+        done. The transaction is one SQLite statement, so the writer needs the GIL only
+        to start it and to return (the service lowers the switch interval so that it gets
+        it while the worker computes)."""
+        rows = [self._row(*item) for item in items]
+        return self._submit(self._write_deferred_and, rows)
+
+    def defer(self, items: list[tuple[str, int | None, dict[str, Any]]]) -> None:
+        """Queue events that need not be durable before anyone acts on them (they can be
+        recomputed from earlier events, like the plans of a step); they are written at the
+        start of the next transaction the writer begins, or by :meth:`flush_deferred` /
+        :meth:`close` (so defer only what follows everything already submitted)."""
+        rows = [self._row(*item) for item in items]
+        with self._defer_lock:   # not through the writer: the caller is on its critical path
+            self._deferred = self._deferred + rows
+
+    @property
+    def deferred(self) -> int:
+        return len(self._deferred)
+
+    def flush_deferred(self) -> None:
+        """Make deferred events durable now (one transaction), if there are any."""
+        if self._deferred:
+            self.append_many([])
+
+    def _write_deferred_and(self, rows: list[Row]) -> list[int]:
+        """(writer thread) The deferred rows then ``rows`` in one durable transaction."""
+        with self._defer_lock:
+            deferred, self._deferred = self._deferred, []
+        try:
+            seqs = self._write(deferred + rows)
+        except BaseException:
+            with self._defer_lock:   # not written: still owed
+                self._deferred = deferred + self._deferred
+            raise
+        self.appended += len(deferred) + len(rows)
+        return seqs[len(deferred):]
+
+    def _write(self, rows: list[Row]) -> list[int]:
+        """Insert ``rows`` in one durable transaction; their seqs. Up to ONE_STATEMENT rows
+        it is a single multi-row INSERT in autocommit mode (one statement, one fsync);
+        more are chunked inside BEGIN ... COMMIT."""
+        if not rows:
+            return []
+        if self._db is None:
+            raise JournalError(f"journal {self.path} is closed")
+        now = time.time()
+        try:
+            if len(rows) <= ONE_STATEMENT:
+                last = self._insert_rows(rows, now)
+            else:
+                self._db.execute("BEGIN IMMEDIATE")
+                for i in range(0, len(rows), ONE_STATEMENT):
+                    last = self._insert_rows(rows[i:i + ONE_STATEMENT], now)
+                self._db.execute("COMMIT")
+        except sqlite3.Error as exc:
+            self._abort()
+            raise JournalError(f"journal write failed: {exc}") from exc
+        except BaseException:
+            self._abort()
+            raise
+        return list(range(last - len(rows) + 1, last + 1))
+
+    def _insert_rows(self, rows: list[Row], now: float) -> int:
+        params: list[Any] = []
+        for kind, vehicle, text in rows:
+            params += (kind, vehicle, text, now)
+        cur = self._db.execute(INSERT + ",".join(["(?,?,?,?)"] * len(rows)), params)
+        return int(cur.lastrowid)
+
+    def _abort(self) -> None:
+        try:
+            if self._db is not None and self._db.in_transaction:
+                self._db.execute("ROLLBACK")
+        except sqlite3.Error:
+            pass
+
+    # -- reading -------------------------------------------------------------------------
     def events(self, kinds: tuple[str, ...] | None = None) -> Iterator[JournalEvent]:
-        """Every event in sequence order (optionally only ``kinds``)."""
-        with self._lock:
-            rows = self._db.execute("SELECT seq, kind, vehicle, payload, wall FROM events ORDER BY seq").fetchall()
+        """Every durable event in sequence order (optionally only ``kinds``)."""
+        rows = self._run(self._query, "SELECT seq, kind, vehicle, payload, wall FROM events ORDER BY seq", ())
         for seq, kind, vehicle, payload, wall in rows:
             if kinds is None or kind in kinds:
                 yield JournalEvent(seq, kind, vehicle, json.loads(payload), wall)
 
     def count(self, kind: str | None = None) -> int:
-        with self._lock:
-            if kind is None:
-                return int(self._db.execute("SELECT COUNT(*) FROM events").fetchone()[0])
-            return int(self._db.execute("SELECT COUNT(*) FROM events WHERE kind=?", (kind,)).fetchone()[0])
+        if kind is None:
+            return int(self._run(self._query, "SELECT COUNT(*) FROM events", ())[0][0])
+        return int(self._run(self._query, "SELECT COUNT(*) FROM events WHERE kind=?", (kind,))[0][0])
+
+    def _query(self, sql: str, args: tuple) -> list[tuple]:
+        if self._db is None:
+            raise JournalError(f"journal {self.path} is closed")
+        return self._db.execute(sql, args).fetchall()
 
     def close(self) -> None:
-        with self._lock:
-            try:
-                self._db.execute("PRAGMA wal_checkpoint(FULL)")
-            except sqlite3.Error:
-                pass
-            self._db.close()
+        """Write what is deferred, checkpoint and close (idempotent)."""
+        try:
+            self._run(self._close)
+        except JournalError:
+            pass
+        self._writer.shutdown(wait=True)
+
+    def _close(self) -> None:
+        if self._db is None:
+            return
+        try:
+            if self._deferred:
+                self._write_deferred_and([])
+        except JournalError:
+            pass
+        try:
+            self._db.execute("PRAGMA wal_checkpoint(FULL)")
+        except sqlite3.Error:
+            pass
+        self._db.close()
+        self._db = None
 
     def __enter__(self) -> "Journal":
         return self

@@ -1,0 +1,196 @@
+"""service/journal.py and the write-ahead path of the core: the transaction that makes a
+step durable runs on the journal's writer thread while the core computes; the plans are
+deferred and recomputed on restore when a crash lost them. Real SQLite files throughout;
+a failing disk is simulated by making the insert raise sqlite3.OperationalError."""
+
+from __future__ import annotations
+
+import math
+import shutil
+import sqlite3
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from robustloc.bridges.messages import Bearing
+from robustloc.service.config import ServiceConfig
+from conftest import open_zenoh_pair, wait_until
+from robustloc.service.core import ServiceCore
+from robustloc.service.daemon import WATCHDOG, Service
+from robustloc.service.journal import Journal, JournalError
+from test_fuzz_service import FakeOutputs
+
+
+def _durable(path: Path) -> list[tuple[str, int | None]]:
+    """(kind, vehicle) of every row another connection can read (what a crash keeps)."""
+    with sqlite3.connect(str(path)) as db:
+        return db.execute("SELECT kind, vehicle FROM events ORDER BY seq").fetchall()
+
+
+def test_async_write_is_durable_when_done_and_keeps_call_order(tmp_path):
+    with Journal(tmp_path / "j.db") as j:
+        fut = j.append_many_async([("bearing", 1, {"k": 0}), ("update", None, {"bearings": 1})])
+        seq = j.append("mission", {"state": "running"})   # submitted after: lands after
+        seqs = fut.result(timeout=5)
+        assert seqs == [seqs[0], seqs[0] + 1] and seq == seqs[1] + 1
+        assert _durable(tmp_path / "j.db") == [("bearing", 1), ("update", None), ("mission", None)]
+        assert j.appended == 3
+
+
+def test_deferred_rows_lead_the_next_transaction_and_survive_close(tmp_path):
+    path = tmp_path / "j.db"
+    with Journal(path) as j:
+        j.append("bearing", {"k": 0}, vehicle=1)
+        j.defer([("plan", 1, {"heading": 0.5})])
+        assert j.deferred == 1
+        assert _durable(path) == [("bearing", 1)]             # not yet written
+        j.append_many([("bearing", 1, {"k": 1})])
+        assert _durable(path) == [("bearing", 1), ("plan", 1), ("bearing", 1)]
+        j.defer([("plan", 1, {"heading": 0.7})])
+    assert _durable(path)[-1] == ("plan", 1)                   # close wrote it
+    with Journal(path) as j:
+        assert [e.payload.get("heading") for e in j.events(("plan",))] == [0.5, 0.7]
+
+
+def test_a_failed_write_raises_keeps_deferred_rows_and_the_next_write_works(tmp_path, monkeypatch):
+    path = tmp_path / "j.db"
+    with Journal(path) as j:
+        j.defer([("plan", 1, {"heading": 0.5})])
+        real = j._insert_rows
+
+        def full(rows, now):
+            raise sqlite3.OperationalError("database or disk is full")
+
+        monkeypatch.setattr(j, "_insert_rows", full)
+        with pytest.raises(JournalError, match="disk is full"):
+            j.append_many_async([("bearing", 1, {"k": 0})]).result(timeout=5)
+        assert _durable(path) == [] and j.deferred == 1 and j.appended == 0
+        monkeypatch.setattr(j, "_insert_rows", real)
+        j.append("bearing", {"k": 1}, vehicle=1)
+        assert _durable(path) == [("plan", 1), ("bearing", 1)]
+    with pytest.raises(JournalError, match="closed"):
+        j.append("bearing", {"k": 2})
+
+
+class OneRover:
+    """A ServiceCore for vehicle 1 driven by hand: heartbeat (GUIDED, armed), telemetry at
+    each target, a bearing of the source at (0, 1)."""
+
+    def __init__(self, journal_path: Path) -> None:
+        self.config = ServiceConfig(vehicles=(1,), journal=str(journal_path), max_steps=0, candidates=36,
+                                    refine=False)
+        self.journal = Journal(journal_path)
+        self.out = FakeOutputs()
+        self.now = 100.0
+        self.core = ServiceCore(self.config, self.journal, self.out, clock=lambda: self.now)
+        self.mav = mavlink2.MAVLink(None, 1, 1)
+        self.t_ms, self.x, self.y = 0, 0.0, 0.0
+        self.msg(self.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
+
+    def msg(self, m) -> None:
+        frame = bytes(m.pack(self.mav))
+        self.core.handle_mavlink(1, mavlink2.MAVLink(None, 1, 1).parse_buffer(frame)[0], self.now)
+
+    def step(self) -> None:
+        """Report the position, take a bearing there, let the core update, plan and send."""
+        self.t_ms += 100
+        self.now += 0.05
+        self.msg(self.mav.local_position_ned_encode(self.t_ms, self.x, self.y, 0, 0, 0, 0))
+        self.core.tick(self.now)
+        az = math.atan2(1.0 - self.y, -self.x)
+        self.core.handle_bearing_payload(1, Bearing(vehicle=1, time=self.t_ms / 1000, azimuth=az, frame="world",
+                                                    sigma=0.1).to_bytes(), self.now)
+        self.core.tick(self.now)
+        target = self.out.sent[-1][1]
+        self.x, self.y = float(target.x), float(target.y)
+
+
+def test_plans_lost_in_a_crash_after_the_send_are_recomputed_identically_on_restore(tmp_path):
+    (tmp_path / "live").mkdir()
+    rig = OneRover(tmp_path / "live" / "j.db")
+    try:
+        for _ in range(12):
+            rig.step()
+        assert rig.journal.deferred == 1          # the last plan: sent, not yet written
+        sent = rig.out.sent[-1][1]
+        kinds = [k for k, _v in _durable(tmp_path / "live" / "j.db")]
+        assert kinds[-1] == "update" and kinds.count("plan") == 11
+        # a crash now keeps exactly what is durable: copy the database files as they are
+        crash = tmp_path / "crash"
+        crash.mkdir()
+        for f in (tmp_path / "live").iterdir():
+            shutil.copy(f, crash / f.name)
+    finally:
+        rig.journal.close()
+    journal = Journal(crash / "j.db")
+    try:
+        core = ServiceCore(rig.config, journal, FakeOutputs(), clock=lambda: 200.0)
+        vs = core.vehicles[1]
+        assert core.counters["restore.replanned"] == 1
+        assert vs.phase == "moving"
+        assert vs.target == pytest.approx((sent.x, sent.y), abs=1e-5)   # float32 on the wire
+        plans = [e.payload for e in journal.events(("plan",))]
+        assert len(plans) == 12
+        assert plans[-1]["target"][:2] == pytest.approx(list(vs.target), abs=1e-12)
+        assert plans[-1]["target"][:2] == pytest.approx([sent.x, sent.y], abs=1e-5)
+        # the live core had made the same decision to the last bit
+        assert plans[-1]["heading"] == rig.core.last_plan[1].heading
+    finally:
+        journal.close()
+
+
+def test_a_journal_failure_sends_nothing_and_is_raised(tmp_path, monkeypatch):
+    (tmp_path / "j").mkdir()
+    rig = OneRover(tmp_path / "j" / "j.db")
+    try:
+        for _ in range(3):
+            rig.step()
+        n_sent = len(rig.out.sent)
+
+        def full(rows, now):
+            raise sqlite3.OperationalError("disk I/O error")
+
+        monkeypatch.setattr(rig.journal, "_insert_rows", full)
+        rig.t_ms += 100
+        rig.msg(rig.mav.local_position_ned_encode(rig.t_ms, rig.x, rig.y, 0, 0, 0, 0))
+        rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=rig.t_ms / 1000, azimuth=1.0, frame="world",
+                                                   sigma=0.1).to_bytes(), rig.now)
+        with pytest.raises(JournalError, match="disk I/O error"):
+            rig.core.flush(rig.now)
+        assert len(rig.out.sent) == n_sent       # nothing commanded on a step that is not durable
+    finally:
+        monkeypatch.undo()
+        rig.journal.close()
+
+
+def test_service_worker_stops_on_a_journal_failure(tmp_path, monkeypatch):
+    """Fail-stop in the daemon: a journal failure ends the worker (it is reported, not
+    swallowed as a rejected input), and the watchdog then silences the heartbeat."""
+    pair = open_zenoh_pair()
+    try:
+        config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), max_steps=0)
+        with Service(config, session=pair.a) as svc:
+            def broken(rows):
+                raise JournalError("journal write failed: disk I/O error")
+
+            monkeypatch.setattr(svc.journal, "_write_deferred_and", broken)
+            svc._enqueue(("query", "mission", _NoReply(), b'{"command": "pause"}'))
+            assert wait_until(lambda: svc.error is not None, 5)
+            assert isinstance(svc.error, JournalError)
+            assert time.monotonic() - svc._alive > WATCHDOG     # the heartbeat thread goes quiet
+            assert svc.core.mission != "paused"                   # not applied without its journal row
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+class _NoReply:
+    key_expr = "robustloc/service/mission"
+
+    def reply(self, key, payload) -> None:
+        raise AssertionError("a request whose journal row failed must not be answered as done")
+
+    def drop(self) -> None:
+        pass
