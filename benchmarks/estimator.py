@@ -1,6 +1,6 @@
 """Estimator update + marginal cost as the graph grows (issue 2 target: growth <= 1.5).
 
-    python benchmarks/estimator.py [--sizes 100,2000] [--timed 300] [--lag 10]
+    python benchmarks/estimator.py [--sizes 100,2000] [--timed 300] [--lag 10] [--pause 0.045]
 
 Drives the paper-2016 scenario (source 1 m away, 0.01 m steps, +-10 deg bearings) on a
 circle at ~1 m range. One estimator per size is first grown to that many steps
@@ -9,6 +9,10 @@ machine load hits every size alike (ratios side by side in one run). A step is
 ``add_odometry + add_bearing + update()`` plus the (pose, source) joint marginal the
 planner reads. Prints the median per size and, last, one JSON line
 ``{"step_ms_at_100", "step_ms_at_2000", "growth", ...}``.
+
+``--pause S``: every timed round also sleeps S s and times one step right after it, the
+way the service steps at 20 Hz (S = 0.045) — back-to-back and after-idle side by side,
+and their ratio (how much colder caches cost on this machine).
 """
 
 from __future__ import annotations
@@ -53,7 +57,7 @@ class Drive:
         return time.perf_counter() - t0
 
 
-def measure(sizes: list[int], timed: int, lag: int) -> dict[int, np.ndarray]:
+def measure(sizes: list[int], timed: int, lag: int, pause: float = 0.0) -> tuple[dict, dict]:
     drives = {}
     for n in sizes:
         d = Drive(lag, seed=n)
@@ -61,10 +65,15 @@ def measure(sizes: list[int], timed: int, lag: int) -> dict[int, np.ndarray]:
             d.step()
         drives[n] = d
     times = {n: [] for n in sizes}
+    idle = {n: [] for n in sizes}
     for _ in range(timed):
         for n in sizes:
             times[n].append(drives[n].step())
-    return {n: np.array(t) * 1e3 for n, t in times.items()}
+            if pause > 0:
+                time.sleep(pause)
+                idle[n].append(drives[n].step())
+    return ({n: np.array(t) * 1e3 for n, t in times.items()},
+            {n: np.array(t) * 1e3 for n, t in idle.items() if t})
 
 
 def main() -> None:
@@ -72,9 +81,10 @@ def main() -> None:
     ap.add_argument("--sizes", default="100,2000", help="graph sizes in steps, comma separated")
     ap.add_argument("--timed", type=int, default=300, help="timed steps per size, interleaved")
     ap.add_argument("--lag", type=int, default=10)
+    ap.add_argument("--pause", type=float, default=0.0, help="s of sleep before an extra timed step per round")
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
-    t = measure(sizes, args.timed, args.lag)
+    t, idle = measure(sizes, args.timed, args.lag, args.pause)
     print(f"machine: {platform.machine()} python {platform.python_version()}; lag {args.lag}; "
           f"{args.timed} interleaved steps per size")
     print(f"{'steps':>8} {'median ms':>10} {'p90 ms':>8} {'p99 ms':>8}")
@@ -84,6 +94,14 @@ def main() -> None:
     out = {f"step_ms_at_{n}": round(float(np.median(t[n])), 4) for n in sizes}
     out["growth"] = round(float(np.median(t[hi]) / np.median(t[lo])), 3)
     out["lag"] = args.lag
+    if idle:
+        print(f"after {args.pause:g} s idle:")
+        for n in sizes:
+            print(f"{n:>8} {np.median(idle[n]):>10.3f} {np.percentile(idle[n], 90):>8.3f} "
+                  f"{np.percentile(idle[n], 99):>8.3f}   x{np.median(idle[n]) / np.median(t[n]):.2f} back to back")
+        out.update({f"idle_step_ms_at_{n}": round(float(np.median(idle[n])), 4) for n in sizes})
+        out["idle_vs_back_to_back"] = round(float(np.median(idle[lo]) / np.median(t[lo])), 3)
+        out["pause_s"] = args.pause
     print(json.dumps(out))
 
 

@@ -19,6 +19,8 @@ one JSON line ``{"accepted_per_s", "published", "accepted", "journaled", "lost",
 from __future__ import annotations
 
 import argparse
+import ctypes
+import gc
 import json
 import math
 import platform
@@ -54,6 +56,17 @@ def rss_mb() -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def settled_rss_mb() -> float:
+    """RSS once garbage is collected and glibc has returned its free pages (what the
+    process keeps, as opposed to what the allocator still holds from the burst)."""
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+    return rss_mb()
 
 
 def main() -> None:
@@ -92,7 +105,7 @@ def main() -> None:
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and not all(vs.registered for vs in svc.core.vehicles.values()):
             time.sleep(0.01)
-        rss0 = rss_mb()
+        rss0 = settled_rss_mb()
         t0 = time.perf_counter()
         end = t0 + args.seconds
         seq = 0
@@ -120,6 +133,7 @@ def main() -> None:
             time.sleep(0.02)
         t_all = time.perf_counter() - t0
         rss1 = rss_mb()
+        rss2 = settled_rss_mb()
         accepted = svc.core.counters.get("bearing.accepted", 0)
         rejected = sum(v for k, v in svc.core.counters.items() if k.startswith("rejected."))
         dropped = svc.dropped
@@ -145,10 +159,12 @@ def main() -> None:
     for r in reasons:
         print(f"  rejected: {r}")
     print(f"RSS {rss0:.1f} MB -> {rss1:.1f} MB (+{rss1 - rss0:.1f} MB, "
-          f"{1e6 * (rss1 - rss0) / max(accepted, 1):.0f} bytes per accepted bearing)")
+          f"{1e6 * (rss1 - rss0) / max(accepted, 1):.0f} bytes per accepted bearing); retained after gc + "
+          f"malloc_trim: +{rss2 - rss0:.1f} MB ({1e6 * (rss2 - rss0) / max(accepted, 1):.0f} bytes per bearing)")
     print(json.dumps({"accepted_per_s": round(rate, 1), "published": published, "accepted": accepted,
                       "journaled": journaled, "lost": lost, "dropped": dropped, "rejected": rejected,
-                      "rss_growth_mb": round(rss1 - rss0, 2), "updates": updates, "seconds": args.seconds,
+                      "rss_growth_mb": round(rss1 - rss0, 2),
+                      "rss_retained_mb": round(rss2 - rss0, 2), "updates": updates, "seconds": args.seconds,
                       "rate": args.rate or "max"}))
 
 

@@ -4,18 +4,22 @@
 
 The service runs as its own process (``robustloc serve``, listening on a free loopback
 port); a minimal MAVLink vehicle in this process (connected over ``tcp/127.0.0.1``)
-answers every target at once: LOCAL_POSITION_NED at the target, then
-a bearing (paper-2016 noise). The clock starts when the bearing is put and stops when
-the next target frame arrives on the vehicle's ``mavlink/in`` key. ``--warmup`` steps
-first grow the graph (the issue's "120-step graph"), then ``--steps`` are timed at
-``--rate`` Hz. In the same run a raw Zenoh ping/pong between this process and an echo
-process, at the same rate and payload size, gives the transport's own two-process round
-trip. The service's compute per step (estimator update, planning, journal commit) is
-read from the timings it publishes on ``<prefix>/estimate``.
+answers every target at once: LOCAL_POSITION_NED at the target, then a bearing
+(paper-2016 noise). The clock starts when the bearing is put and stops when the next
+target frame arrives on the vehicle's ``mavlink/in`` key (the raw Zenoh sample; it is
+decoded after the time is taken). ``--warmup`` steps first grow the graph (the issue's
+"120-step graph"), then ``--steps`` are timed at ``--rate`` Hz. In the same run a raw
+Zenoh ping/pong between this process and an echo process, at the same rate and payload
+size, gives the transport's own two-process round trip. The service's own timings per
+step are read from what it publishes on ``<prefix>/estimate``: estimator update,
+planning, the journal's durable write (on its own thread, overlapping the update),
+bearing delivered -> worker, bearing delivered -> target handed to Zenoh.
 
 Prints a table and, last, one JSON line
 ``{"loop_p50_ms", "loop_p99_ms", "ping_p50_ms", "overhead_p50_ms", "plan_p50_ms", ...}``
-where overhead = loop - ping - (update + plan) at p50 (it includes the journal's fsync).
+where overhead = loop - ping - (update + plan) at p50: everything the service adds
+beyond the transport and its computation (hand-offs, decoding, the part of the journal
+write not hidden behind the computation, packing and publishing).
 """
 
 from __future__ import annotations
@@ -208,19 +212,31 @@ def main() -> None:
     for name, v in (("loop (bearing -> target)", r["lat"]), ("zenoh ping/pong", r["ping"]),
                     ("service: estimator update", r["upd"]), ("service: planning", r["plan"]),
                     ("service: update + plan", r["comp"]),
-                    ("service: journal write", r["journal_ms"]),
-                    ("service: compute", r["compute_ms"]),
-                    ("service: flush (both)", r["flush_ms"]),
+                    ("service: journal write *", r["journal_ms"]),
+                    ("service: compute (+ books)", r["compute_ms"]),
+                    ("service: step (both done)", r["flush_ms"]),
                     ("service: input -> worker", r["ingest_ms"]),
                     ("service: input -> target", r["service_ms"])):
         print(f"{name:<28}{p(v, 50):>9.3f}{p(v, 99):>9.3f}{v.max():>9.3f}")
+    print("* on the journal's writer thread, overlapping the computation")
+    n = len(r["lat"])
+    by_graph = {}
+    if n > 200:
+        print(f"{'graph size (steps)':<28}{'loop p50':>9}{'update':>9}{'plan':>9}")
+        for a in range(0, n, 200):
+            b = min(a + 200, n)
+            name = f"{args.warmup + a}-{args.warmup + b}"
+            by_graph[name] = round(p(r["lat"][a:b], 50), 3)
+            print(f"{name:<28}{p(r['lat'][a:b], 50):>9.3f}{p(r['upd'][a:b], 50):>9.3f}{p(r['plan'][a:b], 50):>9.3f}")
     overhead = p(r["lat"], 50) - p(r["ping"], 50) - p(r["comp"], 50)
     print(f"overhead beyond ping + update + plan at p50: {overhead:.3f} ms")
     print(json.dumps({"loop_p50_ms": round(p(r["lat"], 50), 3), "loop_p99_ms": round(p(r["lat"], 99), 3),
                       "loop_max_ms": round(float(r["lat"].max()), 3), "ping_p50_ms": round(p(r["ping"], 50), 3),
                       "overhead_p50_ms": round(overhead, 3), "plan_p50_ms": round(p(r["plan"], 50), 3),
                       "update_p50_ms": round(p(r["upd"], 50), 3), "journal_p50_ms": round(p(r["jrn"], 50), 3),
-                      "steps": args.steps, "rate_hz": args.rate}))
+                      "service_p50_ms": round(p(r["service_ms"], 50), 3), "ingest_p50_ms": round(p(r["ingest_ms"], 50), 3),
+                      "flush_minus_compute_p50_ms": round(p(r["flush_ms"] - r["compute_ms"], 50), 3),
+                      "loop_p50_by_graph_ms": by_graph, "steps": args.steps, "rate_hz": args.rate}))
 
 
 if __name__ == "__main__":

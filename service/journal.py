@@ -59,7 +59,7 @@ class JournalError(RobustlocError):
 Row = tuple[str, "int | None", str]
 T = TypeVar("T")
 INSERT = "INSERT INTO events(kind, vehicle, payload, wall) VALUES "
-ONE_STATEMENT = 1000   # rows up to which a transaction is one multi-row INSERT (autocommit)
+ONE_STATEMENT = 16     # rows up to which a transaction is one multi-row INSERT (autocommit)
 
 
 class Journal:
@@ -163,8 +163,10 @@ class Journal:
 
     def _write(self, rows: list[Row]) -> list[int]:
         """Insert ``rows`` in one durable transaction; their seqs. Up to ONE_STATEMENT rows
-        it is a single multi-row INSERT in autocommit mode (one statement, one fsync);
-        more are chunked inside BEGIN ... COMMIT."""
+        (a step: odometry, bearing, update marker, deferred plans) it is one multi-row
+        INSERT in autocommit mode: one statement, one fsync, one GIL release. Bursts use
+        BEGIN, executemany, COMMIT (one fsync too; only ONE_STATEMENT + 1 distinct
+        statements are ever prepared, so SQLite's statement cache stays small)."""
         if not rows:
             return []
         if self._db is None:
@@ -172,11 +174,14 @@ class Journal:
         now = time.time()
         try:
             if len(rows) <= ONE_STATEMENT:
-                last = self._insert_rows(rows, now)
+                params: list[Any] = []
+                for kind, vehicle, text in rows:
+                    params += (kind, vehicle, text, now)
+                last = int(self._db.execute(INSERT + ",".join(["(?,?,?,?)"] * len(rows)), params).lastrowid)
             else:
                 self._db.execute("BEGIN IMMEDIATE")
-                for i in range(0, len(rows), ONE_STATEMENT):
-                    last = self._insert_rows(rows[i:i + ONE_STATEMENT], now)
+                self._db.executemany(INSERT + "(?,?,?,?)", [(k, v, t, now) for k, v, t in rows])
+                last = int(self._db.execute("SELECT last_insert_rowid()").fetchone()[0])
                 self._db.execute("COMMIT")
         except sqlite3.Error as exc:
             self._abort()
@@ -185,13 +190,6 @@ class Journal:
             self._abort()
             raise
         return list(range(last - len(rows) + 1, last + 1))
-
-    def _insert_rows(self, rows: list[Row], now: float) -> int:
-        params: list[Any] = []
-        for kind, vehicle, text in rows:
-            params += (kind, vehicle, text, now)
-        cur = self._db.execute(INSERT + ",".join(["(?,?,?,?)"] * len(rows)), params)
-        return int(cur.lastrowid)
 
     def _abort(self) -> None:
         try:

@@ -23,6 +23,24 @@ from robustloc.service.journal import Journal, JournalError
 from test_fuzz_service import FakeOutputs
 
 
+class _Failing:
+    """The journal's connection on a failing disk: every INSERT raises."""
+
+    def __init__(self, db: sqlite3.Connection, message: str = "database or disk is full") -> None:
+        self.db, self.message = db, message
+
+    def execute(self, sql: str, *args):
+        if sql.startswith("INSERT"):
+            raise sqlite3.OperationalError(self.message)
+        return self.db.execute(sql, *args)
+
+    def executemany(self, sql: str, *args):
+        raise sqlite3.OperationalError(self.message)
+
+    def __getattr__(self, name: str):
+        return getattr(self.db, name)
+
+
 def _durable(path: Path) -> list[tuple[str, int | None]]:
     """(kind, vehicle) of every row another connection can read (what a crash keeps)."""
     with sqlite3.connect(str(path)) as db:
@@ -58,20 +76,29 @@ def test_a_failed_write_raises_keeps_deferred_rows_and_the_next_write_works(tmp_
     path = tmp_path / "j.db"
     with Journal(path) as j:
         j.defer([("plan", 1, {"heading": 0.5})])
-        real = j._insert_rows
+        real = j._db
 
-        def full(rows, now):
-            raise sqlite3.OperationalError("database or disk is full")
-
-        monkeypatch.setattr(j, "_insert_rows", full)
+        monkeypatch.setattr(j, "_db", _Failing(j._db))
         with pytest.raises(JournalError, match="disk is full"):
             j.append_many_async([("bearing", 1, {"k": 0})]).result(timeout=5)
         assert _durable(path) == [] and j.deferred == 1 and j.appended == 0
-        monkeypatch.setattr(j, "_insert_rows", real)
+        monkeypatch.setattr(j, "_db", real)
         j.append("bearing", {"k": 1}, vehicle=1)
         assert _durable(path) == [("plan", 1), ("bearing", 1)]
     with pytest.raises(JournalError, match="closed"):
         j.append("bearing", {"k": 2})
+
+
+@pytest.mark.parametrize("n", [1, 16, 17, 600])
+def test_one_transaction_of_any_size_gets_consecutive_seqs_in_order(tmp_path, n):
+    with Journal(tmp_path / "j.db") as j:
+        j.defer([("plan", 1, {"p": 0})])
+        seqs = j.append_many([("bearing", 1, {"k": k}) for k in range(n)])
+        assert len(seqs) == n and seqs == list(range(seqs[0], seqs[0] + n))
+        events = list(j.events())
+    assert [e.kind for e in events] == ["plan"] + ["bearing"] * n
+    assert [e.payload["k"] for e in events[1:]] == list(range(n))
+    assert [e.seq for e in events[1:]] == seqs
 
 
 class OneRover:
@@ -149,10 +176,7 @@ def test_a_journal_failure_sends_nothing_and_is_raised(tmp_path, monkeypatch):
             rig.step()
         n_sent = len(rig.out.sent)
 
-        def full(rows, now):
-            raise sqlite3.OperationalError("disk I/O error")
-
-        monkeypatch.setattr(rig.journal, "_insert_rows", full)
+        monkeypatch.setattr(rig.journal, "_db", _Failing(rig.journal._db, "disk I/O error"))
         rig.t_ms += 100
         rig.msg(rig.mav.local_position_ned_encode(rig.t_ms, rig.x, rig.y, 0, 0, 0, 0))
         rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=rig.t_ms / 1000, azimuth=1.0, frame="world",
