@@ -193,8 +193,12 @@ def test_heartbeat_lost_5s_service_stops_commanding_failsafe_holds_then_resumes(
             assert len(rig.targets) == n_targets, "the service commanded a lost vehicle"
             assert rig.sitl.state().true == held_at.true and rig.sitl.state().mode == HOLD
             rig.proxy.resume()
-            assert wait_until(lambda: svc.core.vehicles[1].link == "ready", 10)
-            assert rig.sitl.state().mode == GUIDED and not rig.sitl.state().failsafe
+            # heartbeats the rover sent during the stall arrive first, the oldest still saying
+            # GUIDED (before its failsafe): the service may take the link as ready on one of
+            # them, then sees HOLD in the next and re-configures; what must hold is that it
+            # ends ready with the rover back in GUIDED, out of failsafe
+            assert wait_until(lambda: svc.core.vehicles[1].link == "ready" and rig.sitl.state().mode == GUIDED
+                              and not rig.sitl.state().failsafe, 10)
             assert svc.wait(timeout=60)
             state = svc.core.state()
         counters = state["counters"]
