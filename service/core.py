@@ -471,11 +471,10 @@ class ServiceCore:
         if plan_from:
             marker["plan_from"] = plan_from
         batch = staged + [("update", None, marker)]
-        t_sub = time.perf_counter()
         durable = self.journal.append_many_async(batch)
-        durable.add_done_callback(lambda _f: self.timings.__setitem__("journal_ms", 1e3 * (time.perf_counter() - t_sub)))
         snap, refused, decisions = self._compute(batch, now)
         seqs = durable.result()
+        self.timings["journal_ms"] = self.journal.last_write_ms
         self.timings["flush_ms"] = 1e3 * (time.perf_counter() - t0)
         for vs, _plan in decisions:   # targets first: they are what the loop latency is made of
             self._send_target(vs, now)

@@ -18,6 +18,7 @@ journal's earlier events determine) into the next transaction.
 from __future__ import annotations
 
 import json
+import math
 import sqlite3
 import threading
 import time
@@ -85,6 +86,7 @@ class Journal:
         self._deferred: list[Row] = []     # rows written at the start of the next transaction
         self._defer_lock = threading.Lock()
         self.appended = 0
+        self.last_write_ms = math.nan   # the last write: submitted -> durable
 
     def _open(self) -> None:
         try:
@@ -128,7 +130,7 @@ class Journal:
         to start it and to return (the service lowers the switch interval so that it gets
         it while the worker computes)."""
         rows = [self._row(*item) for item in items]
-        return self._submit(self._write_deferred_and, rows)
+        return self._submit(self._write_deferred_and, rows, time.perf_counter())
 
     def defer(self, items: list[tuple[str, int | None, dict[str, Any]]]) -> None:
         """Queue events that need not be durable before anyone acts on them (they can be
@@ -148,8 +150,9 @@ class Journal:
         if self._deferred:
             self.append_many([])
 
-    def _write_deferred_and(self, rows: list[Row]) -> list[int]:
-        """(writer thread) The deferred rows then ``rows`` in one durable transaction."""
+    def _write_deferred_and(self, rows: list[Row], submitted: float | None = None) -> list[int]:
+        """(writer thread) The deferred rows then ``rows`` in one durable transaction;
+        :attr:`last_write_ms` is set (submission -> durable) before the caller can see it."""
         with self._defer_lock:
             deferred, self._deferred = self._deferred, []
         try:
@@ -159,6 +162,8 @@ class Journal:
                 self._deferred = deferred + self._deferred
             raise
         self.appended += len(deferred) + len(rows)
+        if submitted is not None:
+            self.last_write_ms = 1e3 * (time.perf_counter() - submitted)
         return seqs[len(deferred):]
 
     def _write(self, rows: list[Row]) -> list[int]:

@@ -196,7 +196,7 @@ def test_service_worker_stops_on_a_journal_failure(tmp_path, monkeypatch):
     try:
         config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), max_steps=0)
         with Service(config, session=pair.a) as svc:
-            def broken(rows):
+            def broken(rows, submitted=None):
                 raise JournalError("journal write failed: disk I/O error")
 
             monkeypatch.setattr(svc.journal, "_write_deferred_and", broken)
