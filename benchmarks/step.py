@@ -47,10 +47,10 @@ class Recorder:
 
 
 class Rover:
-    def __init__(self, journal: Journal, criterion: str) -> None:
+    def __init__(self, journal: Journal, criterion: str, lag: int = 10) -> None:
         self.out = Recorder()
         self.now = 100.0
-        config = ServiceConfig(vehicles=(1,), journal=str(journal.path), criterion=criterion, max_steps=0)
+        config = ServiceConfig(vehicles=(1,), journal=str(journal.path), criterion=criterion, max_steps=0, lag=lag)
         self.core = ServiceCore(config, journal, self.out, clock=lambda: self.now)
         self.mav = mavlink2.MAVLink(None, 1, 1)
         self.rng = np.random.default_rng(1)
@@ -81,10 +81,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200, help="timed rounds (one step back to back, one after the pause)")
     ap.add_argument("--pause", type=float, default=0.045)
     ap.add_argument("--criterion", default="posterior-d")
+    ap.add_argument("--lag", type=int, default=ServiceConfig().lag, help="the estimator's fixed-lag window")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="robustloc-step-") as tmp:
         with Journal(Path(tmp) / "journal.db") as journal:
-            rover = Rover(journal, args.criterion)
+            rover = Rover(journal, args.criterion, args.lag)
             for _ in range(args.warmup):
                 rover.step()
             hot, idle = [], []

@@ -107,13 +107,14 @@ def run_serve(args: argparse.Namespace) -> int:
 
 def run_replay(args: argparse.Namespace) -> int:
     from robustloc.service.config import load_config
-    from robustloc.service.core import replay_events
+    from robustloc.service.core import journaled_estimator_config, replay_events
     from robustloc.service.journal import open_existing
 
     config = load_config(args.config, {"journal": args.journal})
     with open_existing(args.journal) as journal:
         events = list(journal.events())
-    _est, snaps = replay_events(events, config)
+    # the graph the live run built (its estimator, lag, scenario), whatever the defaults now
+    _est, snaps = replay_events(events, journaled_estimator_config(events, config))
     if not snaps:
         print(f"{args.journal}: {len(events)} events, no bearing")
         return 0

@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 ESTIMATORS = ("graph", "implicit")
 RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "horizon", "max_steps", "covariance_budget")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file")
+# what the graph is built with: journaled at start, so a replay rebuilds the same graph
+ESTIMATOR_KEYS = ("estimator", "lag", "scenario")
 
 
 @dataclass(frozen=True)
@@ -50,7 +52,7 @@ class ServiceConfig:
     horizon: int = 1                        # posterior criteria: steps scored ahead (20 = look-ahead)
     step: float = 0.0                       # m per step; 0 = the scenario's step
     estimator: str = "graph"                # "graph" (iSAM2) or "implicit" (pseudo-linear)
-    lag: int = 10                           # fixed-lag window of the graph, updates
+    lag: int = 5                            # fixed-lag window of the graph, updates (graphs default: 10)
     max_steps: int = 120                    # per vehicle; 0 = no step budget
     covariance_budget: float = 0.0          # m; stop when sqrt(lambda_max(Sigma_s)) <= this; 0 = off
     arrival_tolerance: float = 0.0          # m; 0 = 10 % of the step
@@ -90,6 +92,9 @@ class ServiceConfig:
 
     def runtime_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in RUNTIME_KEYS}
+
+    def estimator_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in ESTIMATOR_KEYS}
 
     def with_changes(self, changes: dict[str, Any], *, runtime_only: bool = False) -> "ServiceConfig":
         """A validated copy with ``changes`` applied (ConfigError, self unchanged, if invalid)."""

@@ -98,6 +98,21 @@ def apply_event(est, ev: JournalEvent | tuple[str, dict]):
     return None
 
 
+def journaled_estimator_config(events, config: ServiceConfig) -> ServiceConfig:
+    """``config`` with the estimator settings (estimator, lag, scenario) the
+    journal's first run was started with, when it recorded them: the graph a replay
+    builds is then the live one whatever the defaults are now."""
+    for ev in events:
+        kind, p = (ev.kind, ev.payload) if isinstance(ev, JournalEvent) else ev
+        if kind == "config" and isinstance(p.get("estimator"), dict):
+            try:
+                return config.with_changes(p["estimator"])
+            except ConfigError as exc:
+                log.warning("journaled estimator settings ignored: %s", exc)
+            break
+    return config
+
+
 def replay_events(events, config: ServiceConfig):
     """Rebuild an estimator from journal events; returns (estimator, snapshots)."""
     est = make_estimator(config.estimator, estimator_config(config))
@@ -223,7 +238,8 @@ class ServiceCore:
         runtime config, the mission state and each vehicle's last unfinished target."""
         events = list(self.journal.events())
         if not events:
-            self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "start"})
+            self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "start",
+                                           "estimator": self.config.estimator_dict()})
             return
         plan_from: dict[str, list[float]] = {}   # planning inputs of the last update ...
         planned: set[int] = set()                # ... and the vehicles planned after it
@@ -278,7 +294,8 @@ class ServiceCore:
                 vs.phase = "done"
         if plan_from and not planned:
             self._replan(plan_from, completed)
-        self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "restart"})
+        self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "restart",
+                                       "estimator": self.config.estimator_dict()})
         log.info("restored from journal %s: %d events, %d bearings, mission %s", self.journal.path,
                  len(events), len(self.est.bearings), self.mission)
 

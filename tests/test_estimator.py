@@ -81,7 +81,7 @@ def test_collinear_path_along_line_of_sight_never_crashes():
 
 
 @pytest.mark.parametrize("seed", [2, 7])
-@pytest.mark.parametrize("lag", [5, 30])
+@pytest.mark.parametrize("lag", [3, 5, 30])
 def test_lag_window_matches_full_smoothing(lag, seed):
     # archiving bearings before their pose leaves the window keeps them exact: a short
     # window matches a full smoother (seed 2 enters the source exactly at step 10)

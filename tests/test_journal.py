@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
 from conftest import open_zenoh_pair, wait_until
-from robustloc.service.core import ServiceCore
+from robustloc.service.core import ServiceCore, journaled_estimator_config, replay_events
 from robustloc.service.daemon import WATCHDOG, Service
 from robustloc.service.journal import Journal, JournalError
 from test_fuzz_service import FakeOutputs
@@ -105,9 +105,9 @@ class OneRover:
     """A ServiceCore for vehicle 1 driven by hand: heartbeat (GUIDED, armed), telemetry at
     each target, a bearing of the source at (0, 1)."""
 
-    def __init__(self, journal_path: Path) -> None:
+    def __init__(self, journal_path: Path, **cfg) -> None:
         self.config = ServiceConfig(vehicles=(1,), journal=str(journal_path), max_steps=0, candidates=36,
-                                    refine=False)
+                                    refine=False, **cfg)
         self.journal = Journal(journal_path)
         self.out = FakeOutputs()
         self.now = 100.0
@@ -218,3 +218,26 @@ class _NoReply:
 
     def drop(self) -> None:
         pass
+
+
+def test_replay_rebuilds_the_graph_the_journal_was_written_with(tmp_path):
+    """The start config event records estimator, lag and scenario: a replay with today's
+    defaults (lag 5) still rebuilds the lag-10 graph of the live run, bit for bit."""
+    (tmp_path / "j").mkdir()
+    rig = OneRover(tmp_path / "j" / "j.db", lag=10)
+    try:
+        for _ in range(25):
+            rig.step()
+        live = rig.core.snapshot.source.copy()
+    finally:
+        rig.journal.close()
+    with Journal(tmp_path / "j" / "j.db") as j:
+        events = list(j.events())
+    defaults = ServiceConfig(journal=str(tmp_path / "x.db"))
+    assert defaults.lag == 5
+    config = journaled_estimator_config(events, defaults)
+    assert (config.lag, config.estimator, config.scenario) == (10, "graph", "paper-2016")
+    _est, snaps = replay_events(events, config)
+    assert snaps[-1].source.tolist() == live.tolist()
+    _est, other = replay_events(events, defaults)      # the wrong window: not the live graph
+    assert other[-1].source.tolist() != live.tolist()
