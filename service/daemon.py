@@ -130,9 +130,9 @@ class Service:
             raise
         self._refresh_snapshots()
         # the journal's writer and the Zenoh callbacks need the GIL for a few microseconds
-        # while the worker computes; with Python's default 5 ms interval they would wait for
-        # the whole update (the fsync would no longer overlap it), so the process switches
-        # at 0.2 ms while a service runs (restored by stop())
+        # while the worker computes; with Python's default 5 ms interval they may wait up to
+        # that long behind it (the writer's fsync would then start late), so the process
+        # switches at 0.2 ms while a service runs (restored by stop())
         if self._switch_interval is None:
             self._switch_interval = sys.getswitchinterval()
             sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL))
