@@ -1,6 +1,6 @@
 """Closed-loop latency: bearing published -> next SET_POSITION_TARGET_LOCAL_NED on mavlink/in.
 
-    python benchmarks/loop.py [--steps 1000] [--rate 20] [--warmup 120]
+    python benchmarks/loop.py [--steps 1000] [--rate 20] [--warmup 120] [--lag N]
 
 The service runs as its own process (``robustloc serve``, listening on a free loopback
 port); a minimal MAVLink vehicle in this process (connected over ``tcp/127.0.0.1``)
@@ -139,12 +139,13 @@ with zenoh.open(conf) as s:
 """
 
 
-def run(steps: int, rate: float, warmup: int) -> dict:
+def run(steps: int, rate: float, warmup: int, lag: int | None = None) -> dict:
     """Service and echo peer in their own processes; the vehicle side here."""
     svc_ep, echo_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     tmp = Path(tempfile.mkdtemp(prefix="robustloc-loop-"))
     service = subprocess.Popen([sys.executable, "-m", "robustloc.cli", "serve", "--journal", str(tmp / "journal.db"),
-                                "--max-steps", "0", "--criterion", "posterior-d", "--zenoh-listen", svc_ep],
+                                "--max-steps", "0", "--criterion", "posterior-d", "--zenoh-listen", svc_ep]
+                               + ([] if lag is None else ["--lag", str(lag)]),
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     echo = subprocess.Popen([sys.executable, "-c", ECHO, echo_ep], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             text=True)
@@ -203,8 +204,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--rate", type=float, default=20.0)
     ap.add_argument("--warmup", type=int, default=120)
+    ap.add_argument("--lag", type=int, default=None, help="the service's fixed-lag window (default: its own)")
     args = ap.parse_args()
-    r = run(args.steps, args.rate, args.warmup)
+    r = run(args.steps, args.rate, args.warmup, args.lag)
     p = r["p"]
     print(f"machine: {platform.machine()} python {platform.python_version()}; {args.steps} steps at "
           f"{args.rate:g} Hz after {args.warmup} warm-up steps; graph ended with {r['bearings']} bearings")

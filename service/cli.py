@@ -36,6 +36,7 @@ def register(sub: Any) -> None:
     p.add_argument("--vehicle", type=int, action="append", dest="vehicles", help="vehicle system id (repeatable)")
     p.add_argument("--prefix", help="Zenoh key prefix (default robustloc)")
     p.add_argument("--scenario", help="noise-model preset or TOML (default paper-2016)")
+    p.add_argument("--lag", type=int, help="fixed-lag window of the graph, updates (default 5)")
     p.add_argument("--signing-key", dest="signing_key", help="MAVLink 2 key file (mode 0600)")
     _add_common(p)
     add_zenoh_arguments(p)
@@ -74,7 +75,7 @@ def run_serve(args: argparse.Namespace) -> int:
     from robustloc.service.daemon import Service
 
     over = _overrides(args, ("journal", "vehicles", "prefix", "scenario", "signing_key", "criterion",
-                             "candidates", "estimator", "max_steps", "guard", "horizon"))
+                             "candidates", "estimator", "max_steps", "guard", "horizon", "lag"))
     if args.zenoh_listen:
         over["zenoh_listen"] = tuple(args.zenoh_listen)
     if args.zenoh_connect:
