@@ -104,7 +104,8 @@ class PlannerState:
         if self.joint_cov is not None:
             arr("joint_cov", (4, 4), 2)
             p = self.joint_cov
-            if not np.allclose(p, p.T, rtol=1e-9, atol=1e-15 * max(1.0, float(np.abs(p).max()))):
+            ap = np.abs(p)   # np.allclose(p, p.T, rtol=1e-9, atol=...) without its overhead
+            if not np.all(np.abs(p - p.T) <= 1e-15 * max(1.0, float(ap.max())) + 1e-9 * ap.T):
                 raise InputError("PlannerState.joint_cov must be symmetric")
             object.__setattr__(self, "joint_cov", _readonly(0.5 * (p + p.T)))
 
@@ -180,23 +181,36 @@ def _eig2(a, b, c):
     return lam_max, lam_min, det, tr
 
 
-def _information_criteria(a, b, c) -> dict[str, np.ndarray]:
-    """Criteria of J with J^T J = [[a, b], [b, c]] (identification sense)."""
+ALL_NAMES = ("d", "cond", "e", "a")
+
+
+def _information_criteria(a, b, c, names=ALL_NAMES) -> dict[str, np.ndarray]:
+    """Criteria ``names`` of J with J^T J = [[a, b], [b, c]] (identification sense).
+    "d" alone needs only the determinant (the planner asks for one criterion)."""
+    if tuple(names) == ("d",):
+        return {"d": np.sqrt(np.sqrt(np.maximum(a * c - b * b, 0.0)))}
     lam_max, lam_min, det, tr = _eig2(a, b, c)
     lam_min = np.maximum(lam_min, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return {"d": np.sqrt(np.sqrt(np.maximum(det, 0.0))), "cond": np.sqrt(lam_min / lam_max),
-                "e": np.sqrt(lam_min), "a": np.where(det > 0, tr / det, np.inf)}
+        out = {"d": np.sqrt(np.sqrt(np.maximum(det, 0.0))), "cond": np.sqrt(lam_min / lam_max),
+               "e": np.sqrt(lam_min), "a": np.where(det > 0, tr / det, np.inf)}
+    return {n: out[n] for n in names}
 
 
-def _covariance_criteria(a, b, c) -> dict[str, np.ndarray]:
-    """Criteria of a covariance [[a, b], [b, c]] (uncertainty / posterior sense)."""
+def _covariance_criteria(a, b, c, names=ALL_NAMES) -> dict[str, np.ndarray]:
+    """Criteria ``names`` of a covariance [[a, b], [b, c]] (uncertainty / posterior sense).
+    "d" and "a" alone need no eigenvalues."""
+    if tuple(names) == ("d",):
+        return {"d": np.sqrt(np.sqrt(np.maximum(a * c - b * b, 0.0)))}
+    if tuple(names) == ("a",):
+        return {"a": a + c}
     lam_max, lam_min, det, tr = _eig2(a, b, c)
     lam_min = np.maximum(lam_min, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return {"d": np.sqrt(np.sqrt(np.maximum(det, 0.0))),
-                "cond": np.where(lam_max > 0, np.sqrt(lam_min / lam_max), 0.0),
-                "e": np.sqrt(lam_max), "a": tr}
+        out = {"d": np.sqrt(np.sqrt(np.maximum(det, 0.0))),
+               "cond": np.where(lam_max > 0, np.sqrt(lam_min / lam_max), 0.0),
+               "e": np.sqrt(lam_max), "a": tr}
+    return {n: out[n] for n in names}
 
 
 def _step_cov_terms(state: PlannerState, cos_a, sin_a):
@@ -212,8 +226,9 @@ def _step_cov_terms(state: PlannerState, cos_a, sin_a):
 # Fast path
 # ----------------------------------------------------------------------------------------------
 
-def candidate_scores(state: PlannerState, family: str, headings) -> dict[str, np.ndarray]:
-    """Fast path: every criterion of ``family`` for every heading, {"d", "cond", "e", "a"} -> (n,).
+def candidate_scores(state: PlannerState, family: str, headings, names=ALL_NAMES) -> dict[str, np.ndarray]:
+    """Fast path: the criteria ``names`` (default all of "d", "cond", "e", "a") of ``family``
+    for every heading, name -> (n,).
 
     O(K) precomputation (cached on the state) + O(1) vectorised work per candidate.
     """
@@ -231,7 +246,7 @@ def candidate_scores(state: PlannerState, family: str, headings) -> dict[str, np
         inv_rho = 1.0 / np.sqrt(rho2)
         jx, jy = dy * inv_rho, -dx * inv_rho                 # [sin m, -cos m], m = atan2(dy, dx)
         n = state.normal
-        return _information_criteria(n[0, 0] + jx * jx, n[0, 1] + jx * jy, n[1, 1] + jy * jy)
+        return _information_criteria(n[0, 0] + jx * jx, n[0, 1] + jx * jy, n[1, 1] + jy * jy, names)
 
     q11, q12, q22 = _step_cov_terms(state, cos_a, sin_a)
 
@@ -259,7 +274,7 @@ def candidate_scores(state: PlannerState, family: str, headings) -> dict[str, np
         with np.errstate(divide="ignore", invalid="ignore"):
             inv_det2 = 1.0 / (det * det)
         return _covariance_criteria((m11 * p + m12 * q) * inv_det2, (m11 * q + m12 * rr) * inv_det2,
-                                    (m21 * q + m22 * rr) * inv_det2)
+                                    (m21 * q + m22 * rr) * inv_det2, names)
 
     # posterior
     pj = _joint(state)
@@ -271,7 +286,7 @@ def candidate_scores(state: PlannerState, family: str, headings) -> dict[str, np
     cy = dmat[1, 0] * gx + dmat[1, 1] * gy
     inv_s = 1.0 / ssum
     return _covariance_criteria(sig[0, 0] - cx * cx * inv_s, sig[0, 1] - cx * cy * inv_s,
-                                sig[1, 1] - cy * cy * inv_s)
+                                sig[1, 1] - cy * cy * inv_s, names)
 
 
 def _joint(state: PlannerState) -> dict[str, np.ndarray]:
@@ -290,7 +305,7 @@ def _joint(state: PlannerState) -> dict[str, np.ndarray]:
 # Reference path
 # ----------------------------------------------------------------------------------------------
 
-def reference_scores(state: PlannerState, family: str, headings) -> dict[str, np.ndarray]:
+def reference_scores(state: PlannerState, family: str, headings, names=ALL_NAMES) -> dict[str, np.ndarray]:
     """Reference path: rebuild the full matrices per candidate (SVD, pinv, inverses). Slow."""
     if family not in FAMILIES:
         raise InputError(f"unknown criterion family {family!r}")
@@ -320,7 +335,7 @@ def reference_scores(state: PlannerState, family: str, headings) -> dict[str, np
             crit = covariance_criteria(np.linalg.inv(info)[2:, 2:])
         for name in out:
             out[name][i] = crit[name]
-    return out
+    return {n: out[n] for n in names}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -351,8 +366,19 @@ def _guard_setup(state: PlannerState, criterion: Criterion, guard: TrapGuard):
     return used, sigma_max, info
 
 
+_REFINE_STEPS = np.arange(21.0)
+
+
+def _refine_offsets(width: float) -> np.ndarray:
+    """``np.linspace(-width, width, 21)`` bit for bit, without its overhead."""
+    off = _REFINE_STEPS * (2.0 * width / 20.0) - width
+    off[-1] = width
+    return off
+
+
 def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
-    scores = scorer(state, criterion.family, headings)[criterion.name]
+    names = (criterion.name,)
+    scores = scorer(state, criterion.family, headings, names)[criterion.name]
     allowed = guard.feasible(headings, state.current, state.source, state.step, sigma_max)
     masked = np.where(allowed, scores, np.nan)
     fallback = not np.any(allowed & np.isfinite(scores))
@@ -361,8 +387,8 @@ def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
     if refine and not fallback:
         width = 2.0 * np.pi / headings.size
         for _ in range(3):
-            fine = heading + np.linspace(-width, width, 21)
-            fs = scorer(state, criterion.family, fine)[criterion.name]
+            fine = heading + _refine_offsets(width)
+            fs = scorer(state, criterion.family, fine, names)[criterion.name]
             ok = guard.feasible(fine, state.current, state.source, state.step, sigma_max) & np.isfinite(fs)
             if ok.any():
                 j = criterion.best_index(np.where(ok, fs, np.nan))
@@ -375,7 +401,7 @@ def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
     return heading, score, scores, int(np.count_nonzero(allowed)), fallback
 
 
-def lookahead_scores(state: PlannerState, headings, horizon: int) -> dict[str, np.ndarray]:
+def lookahead_scores(state: PlannerState, headings, horizon: int, names=ALL_NAMES) -> dict[str, np.ndarray]:
     """Posterior criteria after ``horizon`` more bearings along a straight leg (fast path).
 
     For candidate alpha the robot would take bearings at ``u_K + k r (cos a, sin a)``,
@@ -399,10 +425,10 @@ def lookahead_scores(state: PlannerState, headings, horizon: int) -> dict[str, n
     ixy = i0[0, 1] + w * np.sum(gx * gy, axis=1)
     iyy = i0[1, 1] + w * np.sum(gy * gy, axis=1)
     det = ixx * iyy - ixy * ixy
-    return _covariance_criteria(iyy / det, -ixy / det, ixx / det)
+    return _covariance_criteria(iyy / det, -ixy / det, ixx / det, names)
 
 
-def lookahead_scores_reference(state: PlannerState, headings, horizon: int) -> dict[str, np.ndarray]:
+def lookahead_scores_reference(state: PlannerState, headings, horizon: int, names=ALL_NAMES) -> dict[str, np.ndarray]:
     """:func:`lookahead_scores` rebuilt per candidate with explicit sums and inverses (tests)."""
     out: dict[str, list] = {n: [] for n in ("d", "cond", "e", "a")}
     info0 = np.linalg.inv(state.joint_cov[2:, 2:])
@@ -414,7 +440,7 @@ def lookahead_scores_reference(state: PlannerState, headings, horizon: int) -> d
             info += np.outer(g, g) / state.bearing_std**2
         for name, v in covariance_criteria(np.linalg.inv(info)).items():
             out[name].append(float(v))
-    return {n: np.array(v) for n, v in out.items()}
+    return {n: np.array(out[n]) for n in names}
 
 
 def _scorer(base, horizon: int, lookahead):
@@ -423,10 +449,10 @@ def _scorer(base, horizon: int, lookahead):
     if horizon <= 1:
         return base
 
-    def score(state, family, headings):
+    def score(state, family, headings, names=ALL_NAMES):
         if family != "posterior":
-            return base(state, family, headings)
-        return lookahead(state, headings, horizon)
+            return base(state, family, headings, names)
+        return lookahead(state, headings, horizon, names)
 
     return score
 

@@ -89,6 +89,23 @@ def test_a_failed_write_raises_keeps_deferred_rows_and_the_next_write_works(tmp_
         j.append("bearing", {"k": 2})
 
 
+def test_a_really_full_disk_fails_the_write_and_the_journal_recovers(tmp_path):
+    """The same path over the real thing: SQLite's own ``max_page_count`` at the file's
+    current size is a full disk (SQLITE_FULL) for a row that needs a new page."""
+    path = tmp_path / "j.db"
+    with Journal(path) as j:
+        j.append("bearing", {"k": 0}, vehicle=1)
+        j.defer([("plan", 1, {"heading": 0.5})])
+        pages = j._run(j._query, "PRAGMA page_count", ())[0][0]
+        j._run(j._query, f"PRAGMA max_page_count={pages}", ())
+        with pytest.raises(JournalError, match="disk is full"):
+            j.append_many_async([("bearing", 1, {"k": 1, "pad": "x" * 5000})]).result(timeout=5)
+        assert _durable(path) == [("bearing", 1)] and j.deferred == 1 and j.appended == 1
+        j._run(j._query, "PRAGMA max_page_count=1073741823", ())
+        j.append("bearing", {"k": 2, "pad": "x" * 5000}, vehicle=1)
+    assert _durable(path) == [("bearing", 1), ("plan", 1), ("bearing", 1)]
+
+
 @pytest.mark.parametrize("n", [1, 16, 17, 600])
 def test_one_transaction_of_any_size_gets_consecutive_seqs_in_order(tmp_path, n):
     with Journal(tmp_path / "j.db") as j:

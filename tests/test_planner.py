@@ -62,6 +62,22 @@ def test_fast_path_matches_reference_on_random_states():
     assert ties == 0
 
 
+def test_asking_for_one_criterion_gives_exactly_its_full_value():
+    """The planner asks for its criterion alone (``names``; "d" and "a" skip the
+    eigenvalues): bit for bit what the full dict holds, for every family and name."""
+    rng = np.random.default_rng(11)
+    headings = candidate_headings(36)
+    for _ in range(20):
+        state = random_state(rng)
+        for family in ("identification", "uncertainty", "posterior"):
+            full = candidate_scores(state, family, headings)
+            for name in NAMES:
+                one = candidate_scores(state, family, headings, (name,))
+                assert list(one) == [name]
+                np.testing.assert_array_equal(one[name], full[name])
+            assert list(reference_scores(state, family, headings[:3], ("e",))) == ["e"]
+
+
 def test_plan_heading_fast_equals_reference_result():
     rng = np.random.default_rng(7)
     state = random_state(rng)
