@@ -3,15 +3,16 @@
     python benchmarks/ingest.py [--seconds 20] [--vehicles 1] [--rate 0]
 
 The service runs in this process (its own Zenoh session, listening on a free loopback
-port, a real SQLite journal in a temp folder); a second session (connected over
-``tcp/127.0.0.1``) plays the vehicles: heartbeat (GUIDED, armed), one
+port, a real SQLite journal in a temp folder); a second process (its own session,
+connected over ``tcp/127.0.0.1``, so the RSS measured is the service's alone) plays the
+vehicles: heartbeat (GUIDED, armed), one
 LOCAL_POSITION_NED at t = 1 s and 2 s, then valid bearings stamped in between as fast as one
 publisher (congestion control BLOCK, so Zenoh applies back-pressure instead of
 dropping) can put them. The mission is paused so the vehicles stay put: every bearing
 lands on the current pose, a stationary goniometer streaming at full rate.
 
 Reports accepted bearings per second (published, accepted and journaled counts must be
-equal: zero loss of valid samples), RSS growth of the process over the run, and, last,
+equal: zero loss of valid samples), RSS growth of the service's process over the run, and, last,
 one JSON line ``{"accepted_per_s", "published", "accepted", "journaled", "lost",
 "rss_growth_mb", ...}``.
 """
@@ -26,6 +27,8 @@ import math
 import platform
 import resource
 import socket
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -69,19 +72,12 @@ def settled_rss_mb() -> float:
     return rss_mb()
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--vehicles", type=int, default=1)
-    ap.add_argument("--rate", type=float, default=0.0, help="bearings/s per vehicle; 0 = as fast as possible")
-    args = ap.parse_args()
-    vehicles = tuple(range(1, args.vehicles + 1))
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    tmp = Path(tempfile.mkdtemp(prefix="robustloc-ingest-"))
-    journal = tmp / "journal.db"
-    a = open_session(ZenohSettings(listen=(endpoint,)))
+def vehicles_process(endpoint: str, vehicles: tuple[int, ...], seconds: float, rate: float) -> None:
+    """The vehicles, in their own process (so the service's RSS is the service's alone):
+    heartbeats, two positions, then, on "go" from stdin, bearings for ``seconds``; prints
+    one JSON line (published count, this process's RSS growth) and keeps the heartbeat
+    going until stdin closes."""
     b = open_session(ZenohSettings(connect=(endpoint,)))
-    config = ServiceConfig(vehicles=vehicles, journal=str(journal), autostart=False, max_steps=0)
     links = [MavlinkLink(b, v, side="vehicle", source_system=v, source_component=1) for v in vehicles]
     pubs = [b.declare_publisher(keys.bearing("robustloc", v), congestion_control=zenoh.CongestionControl.BLOCK,
                                 reliability=zenoh.Reliability.RELIABLE) for v in vehicles]
@@ -93,59 +89,93 @@ def main() -> None:
                 link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
             stop.wait(0.5)
 
-    published = 0
-    with Service(config, session=a) as svc:
-        hb = threading.Thread(target=heartbeats, daemon=True)
-        hb.start()
-        for i, link in enumerate(links):
-            # standing still: positions at t = 1 s and t = 2 s; bearings are stamped in between
-            # (1 s + 1 us per bearing), so each one already has its pose
-            link.send(link.mav.local_position_ned_encode(1000, 0.1 * i, -0.5, 0, 0, 0, 0))
-            link.send(link.mav.local_position_ned_encode(2000, 0.1 * i, -0.5, 0, 0, 0, 0))
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and not all(vs.registered for vs in svc.core.vehicles.values()):
-            time.sleep(0.01)
-        rss0 = settled_rss_mb()
-        t0 = time.perf_counter()
-        end = t0 + args.seconds
-        seq = 0
-        while time.perf_counter() < end:
-            seq += 1
-            if args.rate > 0:
-                lag = t0 + seq / args.rate - time.perf_counter()
-                if lag > 0:
-                    time.sleep(lag)
-            for v, pub in zip(vehicles, pubs):
-                pub.put(Bearing(vehicle=v, time=1.0 + 1e-6 * seq, azimuth=1.0 + 1e-6 * seq, frame="world",
-                                sigma=SIGMA, seq=seq).to_bytes())
-                published += 1
-        t_pub = time.perf_counter() - t0
-        # drain: wait until the service has accepted everything or stops making progress
-        last, still = -1, time.monotonic()
-        while True:
-            acc = svc.core.counters.get("bearing.accepted", 0)
-            if acc >= published:
-                break
-            if acc != last:
-                last, still = acc, time.monotonic()
-            elif time.monotonic() - still > 5.0:
-                break
-            time.sleep(0.02)
-        t_all = time.perf_counter() - t0
-        rss1 = rss_mb()
-        rss2 = settled_rss_mb()
-        accepted = svc.core.counters.get("bearing.accepted", 0)
-        rejected = sum(v for k, v in svc.core.counters.items() if k.startswith("rejected."))
-        dropped = svc.dropped
-        updates = svc.core.counters.get("updates", 0)
-        reasons = sorted({r["reason"] for r in svc.core.rejections})[:5]
-        stop.set()
-        hb.join(2)
+    hb = threading.Thread(target=heartbeats, daemon=True)
+    hb.start()
+    for i, link in enumerate(links):
+        # standing still: positions at t = 1 s and t = 2 s; bearings are stamped in between
+        # (1 s + 1 us per bearing), so each one already has its pose
+        link.send(link.mav.local_position_ned_encode(1000, 0.1 * i, -0.5, 0, 0, 0, 0))
+        link.send(link.mav.local_position_ned_encode(2000, 0.1 * i, -0.5, 0, 0, 0, 0))
+    if sys.stdin.readline().strip() != "go":
+        return
+    rss0 = settled_rss_mb()
+    published, seq = 0, 0
+    t0 = time.perf_counter()
+    end = t0 + seconds
+    while time.perf_counter() < end:
+        seq += 1
+        if rate > 0:
+            lag = t0 + seq / rate - time.perf_counter()
+            if lag > 0:
+                time.sleep(lag)
+        for v, pub in zip(vehicles, pubs):
+            pub.put(Bearing(vehicle=v, time=1.0 + 1e-6 * seq, azimuth=1.0 + 1e-6 * seq, frame="world",
+                            sigma=SIGMA, seq=seq).to_bytes())
+            published += 1
+    t_pub = time.perf_counter() - t0
+    print(json.dumps({"published": published, "seconds": t_pub, "rss_growth_mb": rss_mb() - rss0}), flush=True)
+    sys.stdin.read()   # until the service has drained and closes our stdin
+    stop.set()
+    hb.join(2)
     for link in links:
         link.close()
     for p in pubs:
         p.undeclare()
     b.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--vehicles", type=int, default=1)
+    ap.add_argument("--rate", type=float, default=0.0, help="bearings/s per vehicle; 0 = as fast as possible")
+    ap.add_argument("--vehicles-process", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    vehicles = tuple(range(1, args.vehicles + 1))
+    if args.vehicles_process:
+        vehicles_process(args.vehicles_process, vehicles, args.seconds, args.rate)
+        return
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    tmp = Path(tempfile.mkdtemp(prefix="robustloc-ingest-"))
+    journal = tmp / "journal.db"
+    a = open_session(ZenohSettings(listen=(endpoint,)))
+    config = ServiceConfig(vehicles=vehicles, journal=str(journal), autostart=False, max_steps=0)
+    with Service(config, session=a) as svc:
+        child = subprocess.Popen([sys.executable, __file__, "--vehicles-process", endpoint, "--seconds",
+                                  str(args.seconds), "--vehicles", str(args.vehicles), "--rate", str(args.rate)],
+                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and not all(vs.registered for vs in svc.core.vehicles.values()):
+                time.sleep(0.01)
+            rss0 = settled_rss_mb()
+            t0 = time.perf_counter()
+            child.stdin.write("go\n")
+            child.stdin.flush()
+            pub = json.loads(child.stdout.readline())
+            published, t_pub = pub["published"], pub["seconds"]
+            # drain: wait until the service has accepted everything or stops making progress
+            last, still = -1, time.monotonic()
+            while True:
+                acc = svc.core.counters.get("bearing.accepted", 0)
+                if acc >= published:
+                    break
+                if acc != last:
+                    last, still = acc, time.monotonic()
+                elif time.monotonic() - still > 5.0:
+                    break
+                time.sleep(0.02)
+            t_all = time.perf_counter() - t0
+            rss1 = rss_mb()
+            rss2 = settled_rss_mb()
+            accepted = svc.core.counters.get("bearing.accepted", 0)
+            rejected = sum(v for k, v in svc.core.counters.items() if k.startswith("rejected."))
+            dropped = svc.dropped
+            updates = svc.core.counters.get("updates", 0)
+            reasons = sorted({r["reason"] for r in svc.core.rejections})[:5]
+        finally:
+            child.stdin.close()
+            child.wait(timeout=30)
     a.close()
     with Journal(journal) as j:
         journaled = j.count("bearing")
@@ -158,14 +188,16 @@ def main() -> None:
           f"estimator updates {updates} ({accepted / max(updates, 1):.0f} bearings per update)")
     for r in reasons:
         print(f"  rejected: {r}")
-    print(f"RSS {rss0:.1f} MB -> {rss1:.1f} MB (+{rss1 - rss0:.1f} MB, "
+    print(f"service RSS {rss0:.1f} MB -> {rss1:.1f} MB (+{rss1 - rss0:.1f} MB, "
           f"{1e6 * (rss1 - rss0) / max(accepted, 1):.0f} bytes per accepted bearing); retained after gc + "
-          f"malloc_trim: +{rss2 - rss0:.1f} MB ({1e6 * (rss2 - rss0) / max(accepted, 1):.0f} bytes per bearing)")
+          f"malloc_trim: +{rss2 - rss0:.1f} MB ({1e6 * (rss2 - rss0) / max(accepted, 1):.0f} bytes per bearing); "
+          f"the vehicles' process: +{pub['rss_growth_mb']:.1f} MB")
     print(json.dumps({"accepted_per_s": round(rate, 1), "published": published, "accepted": accepted,
                       "journaled": journaled, "lost": lost, "dropped": dropped, "rejected": rejected,
                       "rss_growth_mb": round(rss1 - rss0, 2),
-                      "rss_retained_mb": round(rss2 - rss0, 2), "updates": updates, "seconds": args.seconds,
-                      "rate": args.rate or "max"}))
+                      "rss_retained_mb": round(rss2 - rss0, 2),
+                      "publisher_rss_growth_mb": round(pub["rss_growth_mb"], 2), "updates": updates,
+                      "seconds": args.seconds, "rate": args.rate or "max"}))
 
 
 if __name__ == "__main__":

@@ -161,6 +161,11 @@ class EstimateSnapshot:
     failure: str = ""
 
 
+#: growth of the append-only arrays when full (amortised O(1) appends; at most a quarter
+#: of the memory is slack, not the half to all of it that doubling leaves)
+GROWTH = 0.25
+
+
 class _Rows:
     """A growable (n, width) float array: ``append`` amortised O(1), views by index."""
 
@@ -172,7 +177,9 @@ class _Rows:
 
     def append(self, row) -> None:
         if self._n == len(self._a):
-            self._a = np.concatenate([self._a, np.empty_like(self._a)])
+            grown = np.empty((len(self._a) + max(16, int(GROWTH * len(self._a))),) + self._a.shape[1:])
+            grown[:self._n] = self._a
+            self._a = grown
         self._a[self._n] = row
         self._n += 1
 
@@ -336,7 +343,7 @@ class _EstimatorBase:
         fresh_from = marks[-lag - 1] if len(marks) > lag else 0
         start = min(fresh_from, self._ba_n)
         if self._ba_pos is None or len(self._ba_pos) < n:
-            cap = max(64, n + n // 2)
+            cap = max(64, n + int(GROWTH * n))
             pos, m = np.empty((cap, 2)), np.empty(cap)
             if self._ba_pos is not None:
                 pos[:self._ba_n], m[:self._ba_n] = self._ba_pos[:self._ba_n], self._ba_m[:self._ba_n]
@@ -655,9 +662,14 @@ class GraphEstimator(_EstimatorBase):
                 sigma = self.config.source_prior_scale * max(rho, 1e-9)
                 graph.add(gtsam.PriorFactorPoint2(SOURCE_KEY, x0, gtsam.noiseModel.Isotropic.Sigma(2, sigma)))
                 tags.append(("source-prior",))
+            per_pose: dict[int, int] = {}
             for rec in self.bearings[self._pending_from or 0:]:
                 key = pose_key(rec.vehicle, rec.pose_index)
-                if self._stays_in_window(key, self._tick):
+                # the same cap as for later bearings: a robot that streamed bearings from
+                # one place before the source was observable must not bring thousands of
+                # factors into the window (each relinearised with the source)
+                if self._stays_in_window(key, self._tick) and per_pose.get(key, 0) < MAX_WINDOW_BEARINGS_PER_POSE:
+                    per_pose[key] = per_pose.get(key, 0) + 1
                     graph.add(self._bearing_factor(rec))
                     tags.append(("bearing", rec))
                 else:

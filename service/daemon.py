@@ -18,6 +18,7 @@ finishes the current update, flushes the journal and closes the session.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import math
@@ -43,10 +44,27 @@ log = logging.getLogger(__name__)
 
 WORKER_TICK = 0.05       # s between periodic checks
 WATCHDOG = 2.0           # s: heartbeat stops if the worker has not looped for this long
-MAX_QUEUE = 20_000       # inputs waiting for the worker (bounded memory)
+MAX_QUEUE = 4096         # inputs waiting for the worker: 0.25 s of a full-rate burst (bounded memory; beyond it Zenoh pushes back)
 ENQUEUE_BLOCK = 2.0      # s a callback may wait for room before a sample is dropped
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
+MMAP_THRESHOLD = 1 << 20  # bytes: allocations this large always get their own mapping (glibc)
+M_MMAP_THRESHOLD = -3     # mallopt() parameter number (malloc.h)
+
+
+def pin_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
+    """Fix glibc's mmap threshold so every allocation of ``threshold`` bytes or more (the
+    O(K) numpy temporaries of a large graph) gets its own mapping and goes back to the OS
+    when freed. By default glibc raises the threshold after the first such free, later
+    ones then come from the heap and stay there: ``python benchmarks/ingest.py`` kept
+    +60 MB after a burst of 390 000 bearings instead of +36 MB. Process-wide and not
+    undone (the heap it would go back to is the fragmented one); True if it took
+    (glibc only)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, int(threshold)))
+    except (OSError, AttributeError):
+        return False
 
 
 def zenoh_settings(config: ServiceConfig) -> ZenohSettings:
@@ -136,6 +154,7 @@ class Service:
         if self._switch_interval is None:
             self._switch_interval = sys.getswitchinterval()
             sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL))
+        pin_mmap_threshold()
         for target, name in ((self._work, "service-worker"), (self._heartbeat, "service-heartbeat")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()

@@ -72,6 +72,39 @@ def test_all_bearings_from_one_point_reports_no_baseline():
     assert not s.observable and "baseline" in s.reason
 
 
+def test_bearings_streamed_from_one_place_enter_the_window_capped():
+    """A robot streams 300 bearings from where it stands (not observable from one point),
+    moves a little and streams 300 more: when the source enters, each of the two poses
+    brings at most MAX_WINDOW_BEARINGS_PER_POSE factors into the window (the rest go to
+    the archive, as for bearings that arrive later), none is lost, and the estimate is
+    right."""
+    est = E.GraphEstimator()
+    est.add_vehicle(1, (0.5, 0.0, 0.0))
+    rng = np.random.default_rng(3)
+
+    def stream(n):
+        u = est.pose(1)[:2]
+        for _ in range(n):
+            est.add_bearing(1, azimuth(SOURCE, u) + rng.uniform(-BOUND, BOUND))
+
+    stream(300)
+    assert not est.update().observable
+    est.add_odometry(1, (-1.0, 0.0))
+    stream(300)
+    snap = est.update()
+    assert snap.observable
+    assert max(len(v) for v in est._window.values()) <= E.MAX_WINDOW_BEARINGS_PER_POSE
+    factors = est._smoother.getFactors()
+    on_source = sum(1 for i in range(factors.size()) if factors.exists(i) and len(factors.at(i).keys()) == 2
+                    and E.SOURCE_KEY in factors.at(i).keys())
+    assert on_source <= 2 * E.MAX_WINDOW_BEARINGS_PER_POSE
+    archived = 0 if est._archive_rows is None else len(est._archive_rows)
+    in_window = sum(len(v) for v in est._window.values())
+    assert archived + len(est._singles) + len(est._archive_new) + in_window == len(est.bearings) == 600
+    err = np.linalg.norm(snap.source - SOURCE)
+    assert err < 3 * math.sqrt(np.linalg.eigvalsh(snap.source_cov)[-1])
+
+
 def test_collinear_path_along_line_of_sight_never_crashes():
     est = E.GraphEstimator()
     snaps, _ = drive(est, 80, seed=2, heading=lambda u, k: azimuth(SOURCE, u))

@@ -299,3 +299,32 @@ def test_liveliness_tokens_announce_service_and_vehicle(tmp_path):
             assert wait_until(lambda: not alive(keys.liveliness_vehicle("robustloc", 1)), 5)
     finally:
         m.close()
+
+
+def test_pinned_mmap_threshold_gives_large_freed_blocks_back_to_the_os():
+    """daemon.pin_mmap_threshold: after it, an 8 MB block (the size of an O(K) numpy
+    temporary of a large graph) freed and allocated again, many times, leaves the
+    process's RSS where it was (glibc's dynamic threshold would have kept them on the heap)."""
+    import ctypes
+    import gc
+
+    from robustloc.service.daemon import pin_mmap_threshold
+
+    def rss_kb() -> int:
+        with open("/proc/self/status") as fh:
+            return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS:"))
+
+    assert pin_mmap_threshold() is True      # glibc (the Linux machines this runs on)
+    gc.collect()
+    before = rss_kb()
+    libc = ctypes.CDLL("libc.so.6")
+    libc.malloc.restype = ctypes.c_void_p
+    libc.free.argtypes = [ctypes.c_void_p]
+    peak = before
+    for _ in range(8):
+        p = libc.malloc(8 << 20)
+        ctypes.memset(p, 1, 8 << 20)             # touch every page
+        peak = max(peak, rss_kb())
+        libc.free(p)
+    assert peak - before >= 6 << 10                # the block was resident while held
+    assert rss_kb() - before < 2 << 10             # and went back to the OS when freed
