@@ -184,10 +184,17 @@ def _eig2(a, b, c):
 ALL_NAMES = ("d", "cond", "e", "a")
 
 
+def _check_names(names) -> tuple[str, ...]:
+    names = tuple(names)
+    if not names or any(n not in ALL_NAMES for n in names):
+        raise InputError(f"criterion names must be some of {ALL_NAMES}, got {names!r}")
+    return names
+
+
 def _information_criteria(a, b, c, names=ALL_NAMES) -> dict[str, np.ndarray]:
     """Criteria ``names`` of J with J^T J = [[a, b], [b, c]] (identification sense).
     "d" alone needs only the determinant (the planner asks for one criterion)."""
-    if tuple(names) == ("d",):
+    if names == ("d",):
         return {"d": np.sqrt(np.sqrt(np.maximum(a * c - b * b, 0.0)))}
     lam_max, lam_min, det, tr = _eig2(a, b, c)
     lam_min = np.maximum(lam_min, 0.0)
@@ -200,9 +207,9 @@ def _information_criteria(a, b, c, names=ALL_NAMES) -> dict[str, np.ndarray]:
 def _covariance_criteria(a, b, c, names=ALL_NAMES) -> dict[str, np.ndarray]:
     """Criteria ``names`` of a covariance [[a, b], [b, c]] (uncertainty / posterior sense).
     "d" and "a" alone need no eigenvalues."""
-    if tuple(names) == ("d",):
+    if names == ("d",):
         return {"d": np.sqrt(np.sqrt(np.maximum(a * c - b * b, 0.0)))}
-    if tuple(names) == ("a",):
+    if names == ("a",):
         return {"a": a + c}
     lam_max, lam_min, det, tr = _eig2(a, b, c)
     lam_min = np.maximum(lam_min, 0.0)
@@ -234,6 +241,7 @@ def candidate_scores(state: PlannerState, family: str, headings, names=ALL_NAMES
     """
     if family not in FAMILIES:
         raise InputError(f"unknown criterion family {family!r}")
+    names = _check_names(names)
     alpha = np.asarray(headings, dtype=float)
     cos_a, sin_a = np.cos(alpha), np.sin(alpha)
     r = state.step
@@ -309,6 +317,7 @@ def reference_scores(state: PlannerState, family: str, headings, names=ALL_NAMES
     """Reference path: rebuild the full matrices per candidate (SVD, pinv, inverses). Slow."""
     if family not in FAMILIES:
         raise InputError(f"unknown criterion family {family!r}")
+    names = _check_names(names)
     alpha = np.asarray(headings, dtype=float).reshape(-1)
     out = {name: np.empty(alpha.shape) for name in ("d", "cond", "e", "a")}
     for i, a in enumerate(alpha):
@@ -412,6 +421,7 @@ def lookahead_scores(state: PlannerState, headings, horizon: int, names=ALL_NAME
     one vectorised expression; O(H) per candidate. H = 1 scores one step ahead with
     known poses (the plain posterior family also carries the pose noise).
     """
+    names = _check_names(names)
     a = np.asarray(headings, dtype=float)
     k = np.arange(1, horizon + 1, dtype=float)
     px = state.current[0] + state.step * k[None, :] * np.cos(a)[:, None]

@@ -56,10 +56,9 @@ def pin_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
     """Fix glibc's mmap threshold so every allocation of ``threshold`` bytes or more (the
     O(K) numpy temporaries of a large graph) gets its own mapping and goes back to the OS
     when freed. By default glibc raises the threshold after the first such free, later
-    ones then come from the heap and stay there: ``python benchmarks/ingest.py`` kept
-    +60 MB after a burst of 390 000 bearings instead of +36 MB. Process-wide and not
-    undone (the heap it would go back to is the fragmented one); True if it took
-    (glibc only)."""
+    ones then come from the heap and stay there (``tests/test_service.py`` shows the
+    difference; ``python benchmarks/ingest.py`` measures the service's RSS). Process-wide
+    and not undone; True if it took (glibc only)."""
     try:
         libc = ctypes.CDLL("libc.so.6")
         return bool(libc.mallopt(M_MMAP_THRESHOLD, int(threshold)))

@@ -76,6 +76,9 @@ def test_asking_for_one_criterion_gives_exactly_its_full_value():
                 assert list(one) == [name]
                 np.testing.assert_array_equal(one[name], full[name])
             assert list(reference_scores(state, family, headings[:3], ("e",))) == ["e"]
+    for bad in ((), ("x",), ("d", "det")):
+        with pytest.raises(InputError, match="criterion names"):
+            candidate_scores(state, "posterior", headings, bad)
 
 
 def test_plan_heading_fast_equals_reference_result():
