@@ -301,30 +301,42 @@ def test_liveliness_tokens_announce_service_and_vehicle(tmp_path):
         m.close()
 
 
+_PINNED_PROBE = """
+import ctypes, sys
+from robustloc.service.daemon import pin_mmap_threshold
+def rss_kb():
+    with open("/proc/self/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS:"))
+pinned = pin_mmap_threshold() if sys.argv[1] == "pin" else None
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+before = peak = rss_kb()
+for _ in range(8):
+    p = libc.malloc(8 << 20)
+    ctypes.memset(p, 1, 8 << 20)
+    peak = max(peak, rss_kb())
+    libc.free(p)
+print(pinned, peak - before, rss_kb() - before)
+"""
+
+
 def test_pinned_mmap_threshold_gives_large_freed_blocks_back_to_the_os():
-    """daemon.pin_mmap_threshold: after it, an 8 MB block (the size of an O(K) numpy
-    temporary of a large graph) freed and allocated again, many times, leaves the
-    process's RSS where it was (glibc's dynamic threshold would have kept them on the heap)."""
-    import ctypes
-    import gc
+    """daemon.pin_mmap_threshold, in a fresh process (a long-lived heap may hand back
+    blocks it already holds): 8 MB blocks (an O(K) numpy temporary of a large graph)
+    allocated, touched and freed eight times leave the RSS where it was; unpinned, glibc
+    raises its threshold after the first free and keeps the next one on the heap."""
+    import subprocess
+    import sys
 
-    from robustloc.service.daemon import pin_mmap_threshold
+    def probe(mode: str) -> list[str]:
+        out = subprocess.run([sys.executable, "-c", _PINNED_PROBE, mode], capture_output=True, text=True,
+                             timeout=60, check=True).stdout.split()
+        return out
 
-    def rss_kb() -> int:
-        with open("/proc/self/status") as fh:
-            return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS:"))
-
-    assert pin_mmap_threshold() is True      # glibc (the Linux machines this runs on)
-    gc.collect()
-    before = rss_kb()
-    libc = ctypes.CDLL("libc.so.6")
-    libc.malloc.restype = ctypes.c_void_p
-    libc.free.argtypes = [ctypes.c_void_p]
-    peak = before
-    for _ in range(8):
-        p = libc.malloc(8 << 20)
-        ctypes.memset(p, 1, 8 << 20)             # touch every page
-        peak = max(peak, rss_kb())
-        libc.free(p)
-    assert peak - before >= 6 << 10                # the block was resident while held
-    assert rss_kb() - before < 2 << 10             # and went back to the OS when freed
+    pinned, peak, kept = probe("pin")
+    assert pinned == "True"                    # glibc (the Linux machines this runs on)
+    assert int(peak) >= 6 << 10                # each block was resident while held
+    assert int(kept) < 2 << 10                 # and went back to the OS when freed
+    _none, _peak, kept_unpinned = probe("default")
+    assert int(kept_unpinned) >= 6 << 10       # what the pin is for
