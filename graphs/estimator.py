@@ -166,6 +166,10 @@ class EstimateSnapshot:
 GROWTH = 0.25
 
 
+def _no_baseline(n: int) -> str:
+    return f"no baseline: all {n} bearings from one position"
+
+
 class _Rows:
     """A growable (n, width) float array: ``append`` amortised O(1), views by index."""
 
@@ -370,22 +374,52 @@ class _EstimatorBase:
 
         O(K); while no pose was added, the answer is reused until the bearings grow by
         more than 10 % (bearings from the same poses add no baseline), so a goniometer
-        streaming at a standstill does not cost O(K) per update.
+        streaming at a standstill does not cost O(K) per update; and while every bearing
+        is from one position, only the new ones are checked (a stationary goniometer
+        never builds O(K) temporaries).
         """
         key = (sum(len(tr.poses) for tr in self.tracks.values()), len(self.bearings))
         cached = getattr(self, "_obs_cache", None)
-        if cached is not None and cached[0][0] == key[0] and key[1] <= 1.1 * cached[0][1] + 1:
-            return cached[1]
+        if cached is not None and cached[0][0] == key[0]:
+            if cached[2] is not None and self._from_position(cached[0][1], cached[2]):
+                # still all from one place: O(new bearings), no O(K) temporaries
+                result = (None, None, _no_baseline(key[1]))
+                self._obs_cache = (key, result, cached[2])
+                return result
+            if cached[2] is None and key[1] <= 1.1 * cached[0][1] + 1:
+                return cached[1]
         result = self._observability()
-        self._obs_cache = (key, result)
+        one = None
+        if result[2].startswith("no baseline") and len(self.bearings):
+            one = self._positions(0, 1)[0]
+        self._obs_cache = (key, result, one)
         return result
+
+    def _positions(self, start: int, stop: int) -> np.ndarray:
+        """Latest estimated positions (stop - start, 2) of bearings start..stop-1."""
+        rows = self.bearings.array[start:stop]
+        veh, idx = rows[:, 0].astype(int), rows[:, 1].astype(int)
+        out = np.empty((len(rows), 2))
+        for v, tr in self.tracks.items():
+            mask = veh == v
+            if mask.any():
+                out[mask] = tr.poses.array[idx[mask], :2]
+        return out
+
+    def _from_position(self, start: int, where: np.ndarray) -> bool:
+        """True if every bearing from ``start`` on was taken at ``where`` (1 nm)."""
+        for lo in range(start, len(self.bearings), 65536):   # bounded temporaries
+            u = self._positions(lo, min(lo + 65536, len(self.bearings)))
+            if np.max(np.hypot(u[:, 0] - where[0], u[:, 1] - where[1])) >= 1e-9:
+                return False
+        return True
 
     def _observability(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:
         u, m = self.bearing_arrays()
         if len(m) < 2:
             return None, None, f"need two bearings, have {len(m)}"
         if np.max(np.linalg.norm(u - u[0], axis=1)) < 1e-9:
-            return None, None, f"no baseline: all {len(m)} bearings from one position"
+            return None, None, _no_baseline(len(m))
         spread = angular_spread(m)
         if spread < self.config.min_spread:
             return None, None, (f"bearing spread {math.degrees(spread):.2f} deg < "

@@ -105,6 +105,30 @@ def test_bearings_streamed_from_one_place_enter_the_window_capped():
     assert err < 3 * math.sqrt(np.linalg.eigvalsh(snap.source_cov)[-1])
 
 
+def test_a_stationary_stream_checks_only_its_new_bearings(monkeypatch):
+    """While every bearing is from one position, the observability check looks only at
+    the new ones (no O(K) pass): the count in the reason stays right, and a batch from
+    another (existing) pose is seen at once."""
+    est = E.GraphEstimator()
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    est.add_odometry(1, (1.0, 0.0))                    # pose 1 at (1, 0); pose 0 at (0, 0)
+    full = []
+    real = E.GraphEstimator._observability
+    monkeypatch.setattr(E.GraphEstimator, "_observability", lambda self: full.append(1) or real(self))
+    n = 0
+    for _ in range(40):
+        for _ in range(100):
+            n += 1
+            est.add_bearing(1, math.pi / 2 + 1e-6 * n)   # all at pose 1
+        s = est.update()
+        assert not s.observable and s.reason == f"no baseline: all {n} bearings from one position"
+    assert len(full) == 1                               # one full pass, then only the new rows
+    for k in range(500):                                # > 10 % more, from pose 0
+        est.add_bearing(1, math.pi / 2 + 0.3 + 1e-6 * k, pose_index=0)
+    s = est.update()
+    assert len(full) == 2 and "no baseline" not in s.reason
+
+
 def test_collinear_path_along_line_of_sight_never_crashes():
     est = E.GraphEstimator()
     snaps, _ = drive(est, 80, seed=2, heading=lambda u, k: azimuth(SOURCE, u))
