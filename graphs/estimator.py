@@ -353,12 +353,8 @@ class _EstimatorBase:
                 pos[:self._ba_n], m[:self._ba_n] = self._ba_pos[:self._ba_n], self._ba_m[:self._ba_n]
             self._ba_pos, self._ba_m = pos, m
         rows = self.bearings.array[start:n]
-        veh, idx, az, body = rows[:, 0].astype(int), rows[:, 1].astype(int), rows[:, 2], rows[:, 3] > 0
-        poses = np.empty((len(rows), 3))
-        for v, tr in self.tracks.items():
-            mask = veh == v
-            if mask.any():
-                poses[mask] = tr.poses.array[idx[mask]]
+        az, body = rows[:, 2], rows[:, 3] > 0
+        poses = self._poses_at(start, n)
         w = np.where(body, az + poses[:, 2], az)
         self._ba_pos[start:n] = poses[:, :2]
         self._ba_m[start:n] = np.pi - np.mod(np.pi - w, 2.0 * np.pi)
@@ -391,25 +387,25 @@ class _EstimatorBase:
         result = self._observability()
         one = None
         if result[2].startswith("no baseline") and len(self.bearings):
-            one = self._positions(0, 1)[0]
+            one = self._poses_at(0, 1)[0, :2]
         self._obs_cache = (key, result, one)
         return result
 
-    def _positions(self, start: int, stop: int) -> np.ndarray:
-        """Latest estimated positions (stop - start, 2) of bearings start..stop-1."""
+    def _poses_at(self, start: int, stop: int) -> np.ndarray:
+        """Latest pose estimates (stop - start, 3) of bearings start..stop-1 (vectorised)."""
         rows = self.bearings.array[start:stop]
         veh, idx = rows[:, 0].astype(int), rows[:, 1].astype(int)
-        out = np.empty((len(rows), 2))
+        out = np.empty((len(rows), 3))
         for v, tr in self.tracks.items():
             mask = veh == v
             if mask.any():
-                out[mask] = tr.poses.array[idx[mask], :2]
+                out[mask] = tr.poses.array[idx[mask]]
         return out
 
     def _from_position(self, start: int, where: np.ndarray) -> bool:
         """True if every bearing from ``start`` on was taken at ``where`` (1 nm)."""
         for lo in range(start, len(self.bearings), 65536):   # bounded temporaries
-            u = self._positions(lo, min(lo + 65536, len(self.bearings)))
+            u = self._poses_at(lo, min(lo + 65536, len(self.bearings)))
             if np.max(np.hypot(u[:, 0] - where[0], u[:, 1] - where[1])) >= 1e-9:
                 return False
         return True

@@ -326,13 +326,9 @@ def test_pinned_mmap_threshold_gives_large_freed_blocks_back_to_the_os():
     blocks it already holds): 8 MB blocks (an O(K) numpy temporary of a large graph)
     allocated, touched and freed eight times leave the RSS where it was; unpinned, glibc
     raises its threshold after the first free and keeps the next one on the heap."""
-    import subprocess
-    import sys
-
     def probe(mode: str) -> list[str]:
-        out = subprocess.run([sys.executable, "-c", _PINNED_PROBE, mode], capture_output=True, text=True,
-                             timeout=60, check=True).stdout.split()
-        return out
+        return subprocess.run([sys.executable, "-c", _PINNED_PROBE, mode], capture_output=True, text=True,
+                              timeout=60, check=True).stdout.split()
 
     pinned, peak, kept = probe("pin")
     assert pinned == "True"                    # glibc (the Linux machines this runs on)
