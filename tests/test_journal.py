@@ -2,7 +2,7 @@
 step durable runs on the journal's writer thread while the core computes; the plans are
 deferred and recomputed on restore when a crash lost them. Real SQLite files throughout;
 a failing disk is either a connection whose inserts raise sqlite3.OperationalError or,
-for real, SQLite's own max_page_count at the file's size.
+for real, SQLite's own max_page_count at the file's size."""
 
 from __future__ import annotations
 
