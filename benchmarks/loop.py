@@ -8,18 +8,23 @@ answers every target at once: LOCAL_POSITION_NED at the target, then a bearing
 (paper-2016 noise). The clock starts when the bearing is put and stops when the next
 target frame arrives on the vehicle's ``mavlink/in`` key (the raw Zenoh sample; it is
 decoded after the time is taken). ``--warmup`` steps first grow the graph (the issue's
-"120-step graph"), then ``--steps`` are timed at ``--rate`` Hz. In the same run a raw
-Zenoh ping/pong between this process and an echo process, at the same rate and payload
-size, gives the transport's own two-process round trip. The service's own timings per
-step are read from what it publishes on ``<prefix>/estimate``: estimator update,
+"120-step graph"), then ``--steps`` are timed at ``--rate`` Hz. Half a period after each
+timed step, a raw Zenoh ping/pong between this process and an echo process, at the same
+payload size, gives the transport's own two-process round trip *at the same moment*
+(the VM's speed drifts within a run, so the ping is interleaved with the loop, not run
+after it). The service's own timings per step are read from what it publishes on
+``<prefix>/estimate`` (paired with the step by its update count): estimator update,
 planning, the journal's durable write (on its own thread, overlapping the update),
 bearing delivered -> worker, bearing delivered -> target handed to Zenoh.
 
 Prints a table and, last, one JSON line
-``{"loop_p50_ms", "loop_p99_ms", "ping_p50_ms", "overhead_p50_ms", "plan_p50_ms", ...}``
-where overhead = loop - ping - (update + plan) at p50: everything the service adds
-beyond the transport and its computation (hand-offs, decoding, the part of the journal
-write not hidden behind the computation, packing and publishing).
+``{"loop_p50_ms", "loop_p99_ms", "ping_p50_ms", "overhead_p50_ms", "plan_p50_ms", ...}``.
+The overhead of a step is loop - ping - (update + plan) of that step: everything the
+service adds beyond the transport and its computation (hand-offs, decoding, the part of
+the journal write not hidden behind the computation, packing and publishing);
+``overhead_p50_ms`` is its median over the timed steps, and ``overhead_of_p50s_ms`` the
+difference of the three medians (the figure earlier versions of this script printed,
+with the ping run after the loop).
 """
 
 from __future__ import annotations
@@ -102,27 +107,29 @@ class FakeVehicle:
         self.link.close()
 
 
-def ping_pong(b, n: int, rate: float, size: int) -> np.ndarray:
-    """Round trip b -> echo process -> b of ``size``-byte payloads, one every 1/rate s."""
-    got: queue.Queue = queue.Queue()
-    sub_b = b.declare_subscriber("bench/pong", lambda s: got.put(time.perf_counter()))
-    ping_pub = b.declare_publisher("bench/ping")
-    payload = bytes(size)
-    out = []
-    time.sleep(0.2)
-    for i in range(n):
-        t_next = time.perf_counter() + 1.0 / rate
+class Pinger:
+    """Round trips b -> echo process -> b of ``size``-byte payloads, one at a time."""
+
+    def __init__(self, b, size: int) -> None:
+        self._got: queue.Queue = queue.Queue()
+        self._sub = b.declare_subscriber("bench/pong", lambda s: self._got.put(time.perf_counter()))
+        self._pub = b.declare_publisher("bench/ping")
+        self._payload = bytes(size)
+
+    def once(self, timeout: float = 2.0) -> float:
+        """One round trip (ms), or NaN if the pong did not come within ``timeout`` s."""
+        while not self._got.empty():   # a late pong of an earlier ping
+            self._got.get_nowait()
         t0 = time.perf_counter()
-        ping_pub.put(payload)
+        self._pub.put(self._payload)
         try:
-            t1 = got.get(timeout=2.0)
-            out.append(t1 - t0)
+            return 1e3 * (self._got.get(timeout=timeout) - t0)
         except queue.Empty:
-            pass
-        time.sleep(max(0.0, t_next - time.perf_counter()))
-    for x in (sub_b, ping_pub):
-        x.undeclare()
-    return np.array(out) * 1e3
+            return math.nan
+
+    def close(self) -> None:
+        for x in (self._sub, self._pub):
+            x.undeclare()
 
 
 ECHO = """
@@ -149,35 +156,42 @@ def run(steps: int, rate: float, warmup: int, lag: int | None = None) -> dict:
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     echo = subprocess.Popen([sys.executable, "-c", ECHO, echo_ep], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             text=True)
-    lat = []
-    timings: list[dict] = []
+    lat, ping = [], []
+    timings: dict[int, dict] = {}   # estimator update count -> the service's timings of that step
+
+    def on_estimate(smp) -> None:
+        e = Estimate.from_bytes(smp.payload.to_bytes())
+        timings[e.step] = dict(e.timings)
+
     try:
         if "robustloc serve" not in service.stdout.readline() or echo.stdout.readline().strip() != "ready":
             raise RuntimeError("service or echo peer did not start")
         b = open_session(ZenohSettings(connect=(svc_ep, echo_ep)))
-        est_sub = b.declare_subscriber(keys.estimate("robustloc"), lambda smp: timings.append(
-            Estimate.from_bytes(smp.payload.to_bytes()).timings))
+        est_sub = b.declare_subscriber(keys.estimate("robustloc"), on_estimate)
+        payload_size = len(Bearing(vehicle=1, time=1.0, azimuth=0.1, frame="world", sigma=0.1).to_bytes())
+        pinger = Pinger(b, payload_size)
         vehicle = FakeVehicle(b)
         try:
             vehicle.position(0.0, 0.0)
             _t_first, x, y = vehicle.targets.get(timeout=30)
             for k in range(warmup + steps):
-                t_next = time.perf_counter() + 1.0 / rate
+                t_start = time.perf_counter()
                 vehicle.t_ms += 100
                 vehicle.position(x, y)
                 t0 = vehicle.bearing(x, y)
                 t1, x, y = vehicle.targets.get(timeout=10)
                 if k >= warmup:
                     lat.append(1e3 * (t1 - t0))
-                time.sleep(max(0.0, t_next - time.perf_counter()))
+                    time.sleep(max(0.0, t_start + 0.5 / rate - time.perf_counter()))
+                    ping.append(pinger.once())
+                time.sleep(max(0.0, t_start + 1.0 / rate - time.perf_counter()))
             time.sleep(0.2)
             state = json.loads(list(b.get(keys.service_queryable("robustloc", "state"), timeout=5))[0]
                                .ok.payload.to_bytes())
             bearings = state["estimate"]["bearings"]
-            payload_size = len(Bearing(vehicle=1, time=1.0, azimuth=0.1, frame="world", sigma=0.1).to_bytes())
-            ping = ping_pong(b, n=steps, rate=rate, size=payload_size)
         finally:
             vehicle.close()
+            pinger.close()
             est_sub.undeclare()
             b.close()
     finally:
@@ -188,15 +202,19 @@ def run(steps: int, rate: float, warmup: int, lag: int | None = None) -> dict:
                 proc.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    tail = timings[-steps:]
+    # timed step k is the service's update warmup + k + 1 (one update per bearing; checked)
+    tail = [timings.get(warmup + k + 1, {}) for k in range(steps)]
+    paired = sum(1 for t in tail if t)
     upd = np.array([t.get("update_ms", math.nan) for t in tail])
     plan = np.array([t.get("plan_ms", math.nan) for t in tail])
     jrn = np.array([t.get("journal_ms", math.nan) for t in tail])
     extra = {k: np.array([t.get(k, math.nan) for t in tail]) for k in ("ingest_ms", "journal_ms", "compute_ms", "flush_ms", "service_ms")}
-    lat = np.array(lat)
-    p = lambda v, q: float(np.percentile(v, q))  # noqa: E731
+    if paired < 0.95 * steps:
+        raise RuntimeError(f"only {paired} of {steps} timed steps have the service's timings")
+    lat, ping = np.array(lat), np.array(ping)
+    p = lambda v, q: float(np.nanpercentile(v, q))  # noqa: E731
     return {"lat": lat, "ping": ping, "comp": upd + plan, "plan": plan, "upd": upd, "jrn": jrn, **extra, "bearings": bearings,
-            "p": p}
+            "overhead": lat - ping - (upd + plan), "paired": paired, "p": p}
 
 
 def main() -> None:
@@ -209,7 +227,8 @@ def main() -> None:
     r = run(args.steps, args.rate, args.warmup, args.lag)
     p = r["p"]
     print(f"machine: {platform.machine()} python {platform.python_version()}; {args.steps} steps at "
-          f"{args.rate:g} Hz after {args.warmup} warm-up steps; graph ended with {r['bearings']} bearings")
+          f"{args.rate:g} Hz after {args.warmup} warm-up steps, a ping half a period after each; "
+          f"graph ended with {r['bearings']} bearings; {r['paired']} steps paired with the service's timings")
     print(f"{'':<28}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}")
     for name, v in (("loop (bearing -> target)", r["lat"]), ("zenoh ping/pong", r["ping"]),
                     ("service: estimator update", r["upd"]), ("service: planning", r["plan"]),
@@ -218,9 +237,11 @@ def main() -> None:
                     ("service: compute (+ books)", r["compute_ms"]),
                     ("service: step (both done)", r["flush_ms"]),
                     ("service: input -> worker", r["ingest_ms"]),
-                    ("service: input -> target", r["service_ms"])):
-        print(f"{name:<28}{p(v, 50):>9.3f}{p(v, 99):>9.3f}{v.max():>9.3f}")
+                    ("service: input -> target", r["service_ms"]),
+                    ("overhead (loop-ping-comp) **", r["overhead"])):
+        print(f"{name:<28}{p(v, 50):>9.3f}{p(v, 99):>9.3f}{np.nanmax(v):>9.3f}")
     print("* on the journal's writer thread, overlapping the computation")
+    print("** per step: loop - its ping - (its update + plan)")
     n = len(r["lat"])
     by_graph = {}
     if n > 200:
@@ -230,14 +251,27 @@ def main() -> None:
             name = f"{args.warmup + a}-{args.warmup + b}"
             by_graph[name] = round(p(r["lat"][a:b], 50), 3)
             print(f"{name:<28}{p(r['lat'][a:b], 50):>9.3f}{p(r['upd'][a:b], 50):>9.3f}{p(r['plan'][a:b], 50):>9.3f}")
-    overhead = p(r["lat"], 50) - p(r["ping"], 50) - p(r["comp"], 50)
-    print(f"overhead beyond ping + update + plan at p50: {overhead:.3f} ms")
+    # where the overhead goes (medians per step; they add up to the overhead only roughly)
+    parts = {"transport beyond the ping": r["lat"] - r["ping"] - r["service_ms"],
+             "input -> worker": r["ingest_ms"],
+             "staging + journal tail": r["flush_ms"] - r["compute_ms"],
+             "bookkeeping in the computation": r["compute_ms"] - r["comp"],
+             "target packed + handed to Zenoh": r["service_ms"] - r["ingest_ms"] - r["flush_ms"]}
+    print(f"{'overhead, by part':<34}{'p50 ms':>9}")
+    for name, v in parts.items():
+        print(f"  {name:<32}{p(v, 50):>9.3f}")
+    overhead = p(r["overhead"], 50)
+    of_p50s = p(r["lat"], 50) - p(r["ping"], 50) - p(r["comp"], 50)
+    print(f"overhead beyond ping + update + plan at p50: {overhead:.3f} ms "
+          f"(difference of the medians: {of_p50s:.3f} ms)")
     print(json.dumps({"loop_p50_ms": round(p(r["lat"], 50), 3), "loop_p99_ms": round(p(r["lat"], 99), 3),
                       "loop_max_ms": round(float(r["lat"].max()), 3), "ping_p50_ms": round(p(r["ping"], 50), 3),
-                      "overhead_p50_ms": round(overhead, 3), "plan_p50_ms": round(p(r["plan"], 50), 3),
+                      "overhead_p50_ms": round(overhead, 3), "overhead_of_p50s_ms": round(of_p50s, 3),
+                      "plan_p50_ms": round(p(r["plan"], 50), 3),
                       "update_p50_ms": round(p(r["upd"], 50), 3), "journal_p50_ms": round(p(r["jrn"], 50), 3),
                       "service_p50_ms": round(p(r["service_ms"], 50), 3), "ingest_p50_ms": round(p(r["ingest_ms"], 50), 3),
                       "flush_minus_compute_p50_ms": round(p(r["flush_ms"] - r["compute_ms"], 50), 3),
+                      "overhead_parts_p50_ms": {k: round(p(v, 50), 3) for k, v in parts.items()},
                       "loop_p50_by_graph_ms": by_graph, "steps": args.steps, "rate_hz": args.rate}))
 
 
