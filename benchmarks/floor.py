@@ -85,9 +85,9 @@ def wake(rounds: int, pause: float, busy: bool) -> np.ndarray:
 
 def journal_write(rounds: int, pause: float, busy: bool, pinned: bool) -> dict[str, np.ndarray]:
     """The writer thread's start and durable times (ms after submission)."""
-    cpus = sorted(os.sched_getaffinity(0))
-    tmp = tempfile.mkdtemp(prefix="robustloc-floor-")
-    db = sqlite3.connect(str(Path(tmp) / "j.db"), isolation_level=None, check_same_thread=False)
+    cpus = sorted(os.sched_getaffinity(0)) if pinned else []
+    tmp = tempfile.TemporaryDirectory(prefix="robustloc-floor-")
+    db = sqlite3.connect(str(Path(tmp.name) / "j.db"), isolation_level=None, check_same_thread=False)
     db.execute("PRAGMA journal_mode=WAL")
     db.execute("PRAGMA synchronous=FULL")
     db.execute("CREATE TABLE events(seq INTEGER PRIMARY KEY AUTOINCREMENT, kind TEXT, vehicle INTEGER,"
@@ -106,7 +106,7 @@ def journal_write(rounds: int, pause: float, busy: bool, pinned: bool) -> dict[s
 
     th = threading.Thread(target=writer)
     th.start()
-    before = os.sched_getaffinity(0)
+    before = os.sched_getaffinity(0) if pinned else None
     if pinned:
         os.sched_setaffinity(0, {cpus[0]})
     start, durable = [], []
@@ -121,10 +121,12 @@ def journal_write(rounds: int, pause: float, busy: bool, pinned: bool) -> dict[s
             start.append(s)
             durable.append(d)
     finally:
-        os.sched_setaffinity(0, before)
+        if before is not None:
+            os.sched_setaffinity(0, before)
         jobs.put(None)
         th.join()
         db.close()
+        tmp.cleanup()
     return {"start": 1e3 * np.array(start), "durable": 1e3 * np.array(durable)}
 
 
@@ -179,7 +181,7 @@ def main() -> None:
     ap.add_argument("--pause", type=float, default=0.045, help="idle s before each round (the service's 20 Hz)")
     args = ap.parse_args()
     sys.setswitchinterval(SWITCH_INTERVAL)
-    two = len(os.sched_getaffinity(0)) >= 2
+    two = hasattr(os, "sched_setaffinity") and len(os.sched_getaffinity(0)) >= 2   # Linux
     r, pz = args.rounds, args.pause
     wakes = {"wake, main idle": wake(r, pz, False), "wake, main busy in Python": wake(r, pz, True)}
     alone = journal_write(r, pz, busy=False, pinned=False)
