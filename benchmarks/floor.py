@@ -45,12 +45,13 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+from robustloc.service.journal import INSERT, SCHEMA
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 SWITCH_INTERVAL = 2e-4    # the service's (service/daemon.py)
 BUSY = 0.0025             # s of Python the main thread runs while the writer writes
 ROWS = [("bearing", 1, "x" * 300, 1.0)] * 4   # about one step's journal rows
-INSERT = "INSERT INTO events(kind, vehicle, payload, wall) VALUES " + ",".join(["(?,?,?,?)"] * len(ROWS))
 
 
 def _busy(until: float) -> None:
@@ -90,8 +91,8 @@ def journal_write(rounds: int, pause: float, busy: bool, pinned: bool) -> dict[s
     db = sqlite3.connect(str(Path(tmp.name) / "j.db"), isolation_level=None, check_same_thread=False)
     db.execute("PRAGMA journal_mode=WAL")
     db.execute("PRAGMA synchronous=FULL")
-    db.execute("CREATE TABLE events(seq INTEGER PRIMARY KEY AUTOINCREMENT, kind TEXT, vehicle INTEGER,"
-               " payload TEXT, wall REAL)")
+    db.executescript(SCHEMA)   # the service journal's own table and statement
+    sql = INSERT + ",".join(["(?,?,?,?)"] * len(ROWS))
     params = [v for row in ROWS for v in row]
     jobs: queue.SimpleQueue = queue.SimpleQueue()
     done: queue.SimpleQueue = queue.SimpleQueue()
@@ -101,7 +102,7 @@ def journal_write(rounds: int, pause: float, busy: bool, pinned: bool) -> dict[s
             os.sched_setaffinity(0, set(cpus[1:]))
         while (t0 := jobs.get()) is not None:
             t1 = time.perf_counter()
-            db.execute(INSERT, params)
+            db.execute(sql, params)
             done.put((t1 - t0, time.perf_counter() - t0))
 
     th = threading.Thread(target=writer)

@@ -207,13 +207,12 @@ def run(steps: int, rate: float, warmup: int, lag: int | None = None) -> dict:
     paired = sum(1 for t in tail if t)
     upd = np.array([t.get("update_ms", math.nan) for t in tail])
     plan = np.array([t.get("plan_ms", math.nan) for t in tail])
-    jrn = np.array([t.get("journal_ms", math.nan) for t in tail])
     extra = {k: np.array([t.get(k, math.nan) for t in tail]) for k in ("ingest_ms", "journal_ms", "compute_ms", "flush_ms", "service_ms")}
     if paired < 0.95 * steps:
         raise RuntimeError(f"only {paired} of {steps} timed steps have the service's timings")
     lat, ping = np.array(lat), np.array(ping)
     p = lambda v, q: float(np.nanpercentile(v, q))  # noqa: E731
-    return {"lat": lat, "ping": ping, "comp": upd + plan, "plan": plan, "upd": upd, "jrn": jrn, **extra, "bearings": bearings,
+    return {"lat": lat, "ping": ping, "comp": upd + plan, "plan": plan, "upd": upd, **extra, "bearings": bearings,
             "overhead": lat - ping - (upd + plan), "paired": paired, "p": p}
 
 
@@ -268,7 +267,7 @@ def main() -> None:
                       "loop_max_ms": round(float(r["lat"].max()), 3), "ping_p50_ms": round(p(r["ping"], 50), 3),
                       "overhead_p50_ms": round(overhead, 3), "overhead_of_p50s_ms": round(of_p50s, 3),
                       "plan_p50_ms": round(p(r["plan"], 50), 3),
-                      "update_p50_ms": round(p(r["upd"], 50), 3), "journal_p50_ms": round(p(r["jrn"], 50), 3),
+                      "update_p50_ms": round(p(r["upd"], 50), 3), "journal_p50_ms": round(p(r["journal_ms"], 50), 3),
                       "service_p50_ms": round(p(r["service_ms"], 50), 3), "ingest_p50_ms": round(p(r["ingest_ms"], 50), 3),
                       "flush_minus_compute_p50_ms": round(p(r["flush_ms"] - r["compute_ms"], 50), 3),
                       "overhead_parts_p50_ms": {k: round(p(v, 50), 3) for k, v in parts.items()},

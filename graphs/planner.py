@@ -184,6 +184,11 @@ def _eig2(a, b, c):
 ALL_NAMES = ("d", "cond", "e", "a")
 
 
+def _root_det(a, b, c, det=None):
+    """The "d" criterion of [[a, b], [b, c]]: det^(1/4) (clipped at 0)."""
+    return np.sqrt(np.sqrt(np.maximum(a * c - b * b if det is None else det, 0.0)))
+
+
 def _check_names(names) -> tuple[str, ...]:
     names = tuple(names)
     if not names or any(n not in ALL_NAMES for n in names):
@@ -195,11 +200,11 @@ def _information_criteria(a, b, c, names=ALL_NAMES) -> dict[str, np.ndarray]:
     """Criteria ``names`` of J with J^T J = [[a, b], [b, c]] (identification sense).
     "d" alone needs only the determinant (the planner asks for one criterion)."""
     if names == ("d",):
-        return {"d": np.sqrt(np.sqrt(np.maximum(a * c - b * b, 0.0)))}
+        return {"d": _root_det(a, b, c)}
     lam_max, lam_min, det, tr = _eig2(a, b, c)
     lam_min = np.maximum(lam_min, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = {"d": np.sqrt(np.sqrt(np.maximum(det, 0.0))), "cond": np.sqrt(lam_min / lam_max),
+        out = {"d": _root_det(a, b, c, det), "cond": np.sqrt(lam_min / lam_max),
                "e": np.sqrt(lam_min), "a": np.where(det > 0, tr / det, np.inf)}
     return {n: out[n] for n in names}
 
@@ -208,13 +213,13 @@ def _covariance_criteria(a, b, c, names=ALL_NAMES) -> dict[str, np.ndarray]:
     """Criteria ``names`` of a covariance [[a, b], [b, c]] (uncertainty / posterior sense).
     "d" and "a" alone need no eigenvalues."""
     if names == ("d",):
-        return {"d": np.sqrt(np.sqrt(np.maximum(a * c - b * b, 0.0)))}
+        return {"d": _root_det(a, b, c)}
     if names == ("a",):
         return {"a": a + c}
     lam_max, lam_min, det, tr = _eig2(a, b, c)
     lam_min = np.maximum(lam_min, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = {"d": np.sqrt(np.sqrt(np.maximum(det, 0.0))),
+        out = {"d": _root_det(a, b, c, det),
                "cond": np.where(lam_max > 0, np.sqrt(lam_min / lam_max), 0.0),
                "e": np.sqrt(lam_max), "a": tr}
     return {n: out[n] for n in names}
