@@ -9,38 +9,59 @@ Table ``events(seq INTEGER PRIMARY KEY, kind TEXT, vehicle INTEGER, payload TEXT
 wall REAL)``; kinds: ``config``, ``vehicle``, ``odometry``, ``bearing``, ``update`` (the estimator
 ran one update over the events since the previous one), ``plan``, ``mission``.
 Bursts are group-committed (:meth:`Journal.append_many`: one transaction, one fsync).
-:meth:`Journal.append_many_async` hands a transaction to the journal's writer
-thread, so the service computes while the disk syncs (and sends nothing before it is
-done); :meth:`Journal.defer` queues rows that may lag (plans, which the
-journal's earlier events determine) into the next transaction.
+
+The database is written by the journal's own writer *process*
+(:mod:`robustloc.service.journal_writer`), which has its own GIL:
+:meth:`Journal.append_many_async` sends it a transaction and returns at once, so the
+service computes while the disk syncs (and sends nothing before it is done), and the
+writer needs nothing from the computing thread to finish. Before each write the journal
+keeps the writer off the CPU the caller is running on (``sched_setaffinity``), because
+Linux wakes a task on its waker's CPU, behind the computation. :meth:`Journal.defer`
+queues rows that may lag (plans, which the journal's earlier events determine) into the
+next transaction.
 """
 
 from __future__ import annotations
 
+import collections
+import ctypes
 import json
 import math
-import sqlite3
+import os
+import pickle
+import select
+import subprocess
+import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from robustloc.errors import ConfigError, RobustlocError
+from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHEMA
+
+__all__ = ["KINDS", "SCHEMA", "INSERT", "ONE_STATEMENT", "Journal", "JournalError", "JournalEvent", "Durable",
+           "open_existing"]
 
 KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission")
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS events (
-    seq     INTEGER PRIMARY KEY AUTOINCREMENT,
-    kind    TEXT    NOT NULL,
-    vehicle INTEGER,
-    payload TEXT    NOT NULL,
-    wall    REAL    NOT NULL
-);
-CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-"""
+WRITER = Path(__file__).with_name("journal_writer.py")
+OPEN_TIMEOUT = 30.0     # s for the writer process to start and open the database
+CLOSE_TIMEOUT = 30.0    # s for it to checkpoint and exit
+
+
+def _cpu_probe():
+    """``sched_getcpu`` from the C library (glibc, musl), or None where there is none."""
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).sched_getcpu
+    except (OSError, AttributeError):
+        return None
+    fn.restype, fn.argtypes = ctypes.c_int, []
+    return fn if fn() >= 0 and hasattr(os, "sched_setaffinity") else None
+
+
+_sched_getcpu = _cpu_probe()
 
 
 @dataclass(frozen=True)
@@ -53,59 +74,182 @@ class JournalEvent:
 
 
 class JournalError(RobustlocError):
-    """The journal could not make a transaction durable (disk full, I/O error): nothing
-    of that transaction counts as written, and the service must not act on it."""
+    """The journal could not make a transaction durable (disk full, I/O error, its writer
+    process gone): nothing of that transaction counts as written, and the service must not
+    act on it."""
 
 
 Row = tuple[str, "int | None", str]
-T = TypeVar("T")
-INSERT = "INSERT INTO events(kind, vehicle, payload, wall) VALUES "
-ONE_STATEMENT = 16     # rows up to which a transaction is one multi-row INSERT (autocommit)
+
+
+class Durable:
+    """One submitted request of a :class:`Journal`: its result once the writer process has
+    replied (for a write: its seqs, once durable). Replies are read by whoever waits, in
+    request order, so no thread has to be woken to deliver them."""
+
+    __slots__ = ("_journal", "_op", "_rows", "_deferred", "_submitted", "_done", "_value", "_error")
+
+    def __init__(self, journal: "Journal", op: str, rows: list[Row] | None = None, deferred: list[Row] | None = None,
+                 submitted: float = math.nan) -> None:
+        self._journal, self._op, self._rows, self._deferred = journal, op, rows, deferred or []
+        self._submitted = submitted
+        self._done = False
+        self._value: Any = None
+        self._error: BaseException | None = None
+
+    def done(self) -> bool:
+        """Whether the reply is in (reads those already sent, without waiting)."""
+        return self._done or self._journal._collect(self, 0.0)
+
+    def result(self, timeout: float | None = None) -> Any:
+        """The reply's value; JournalError if the request failed, TimeoutError if no reply
+        came within ``timeout`` s (None: wait as long as it takes)."""
+        if not self._done and not self._journal._collect(self, timeout):
+            raise TimeoutError(f"no reply from the journal writer in {timeout} s")
+        if self._error is not None:
+            raise self._error
+        return self._value
 
 
 class Journal:
     """Append-only event log on a real SQLite file (context manager).
 
-    Every database operation runs, in call order, on the journal's own writer thread, so
+    Every database operation runs, in call order, in the journal's writer process, so
     :meth:`append_many_async` can return at once and later calls still land after it.
+    ``steer=False`` leaves the writer wherever the OS puts it (for comparisons).
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, steer: bool = True) -> None:
         self.path = Path(path)
         if self.path.is_dir():
             raise ConfigError(f"journal path {self.path} is a directory")
         if not self.path.parent.exists():
             raise ConfigError(f"journal directory {self.path.parent} does not exist")
-        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal-writer")
-        self._db: sqlite3.Connection | None = None
-        try:
-            self._run(self._open)
-        except BaseException:
-            self._writer.shutdown(wait=True)
-            raise
-        self._deferred: list[Row] = []     # rows written at the start of the next transaction
+        self._send_lock = threading.Lock()     # request bytes and the pending queue, in one order
+        self._recv_lock = threading.Lock()     # one reader of replies at a time
         self._defer_lock = threading.Lock()
+        self._pending: collections.deque[Durable] = collections.deque()
+        self._deferred: list[Row] = []     # rows written at the start of the next transaction
+        self._broken: str | None = None    # why the writer process can take no more requests
         self.appended = 0
         self.last_write_ms = math.nan   # the last write: submitted -> durable
-
-    def _open(self) -> None:
+        self._cpus = frozenset(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else frozenset()
+        self._steer = steer and _sched_getcpu is not None and len(self._cpus) > 1
+        self._kept_off: int | None = None   # the CPU the writer is currently kept off
         try:
-            self._db = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False)
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.executescript(SCHEMA)
-        except sqlite3.Error as exc:
-            raise ConfigError(f"cannot open journal {self.path}: {exc}") from exc
-
-    def _run(self, fn: Callable[..., T], *args: Any) -> T:
-        """Run ``fn`` on the writer thread after everything submitted before; its result."""
-        return self._submit(fn, *args).result()
-
-    def _submit(self, fn: Callable[..., T], *args: Any) -> "Future[T]":
+            self._proc = subprocess.Popen([sys.executable, "-I", "-S", str(WRITER), str(self.path)],
+                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+        except OSError as exc:
+            raise ConfigError(f"cannot start the journal writer for {self.path}: {exc}") from exc
+        self._wfd, self._rfd = self._proc.stdin.fileno(), self._proc.stdout.fileno()
+        opened = Durable(self, "open")
+        self._pending.append(opened)
         try:
-            return self._writer.submit(fn, *args)
-        except RuntimeError as exc:   # shut down
-            raise JournalError(f"journal {self.path} is closed") from exc
+            opened.result(OPEN_TIMEOUT)
+        except (JournalError, TimeoutError) as exc:
+            self._stop_process()
+            raise ConfigError(str(exc) if isinstance(exc, JournalError) else
+                              f"journal writer for {self.path} did not start in {OPEN_TIMEOUT:.0f} s") from exc
+
+    # -- the writer process -----------------------------------------------------------
+    def _request(self, message: tuple, durable: Durable) -> Durable:
+        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        with self._send_lock:
+            if self._broken is not None:
+                raise JournalError(self._broken)
+            if self._steer and message[0] == "write":
+                self._keep_writer_off_this_cpu()
+            self._pending.append(durable)
+            view = memoryview(HEADER.pack(len(data)) + data)
+            try:
+                while view:
+                    view = view[os.write(self._wfd, view):]
+            except OSError as exc:
+                self._pending.pop()
+                self._fail(f"journal writer for {self.path} is gone ({exc})")
+                raise JournalError(self._broken) from exc
+        return durable
+
+    def _keep_writer_off_this_cpu(self) -> None:
+        """Let the writer run anywhere but here: woken by this thread, Linux would queue
+        it on this CPU behind the computation (about 1 ms later, measured by
+        ``benchmarks/floor.py``)."""
+        cpu = _sched_getcpu()
+        if cpu == self._kept_off or cpu < 0:
+            return
+        try:
+            os.sched_setaffinity(self._proc.pid, self._cpus - {cpu})
+            self._kept_off = cpu
+        except OSError:   # not allowed here (a cpuset, a sandbox) or the writer is gone
+            self._steer = False
+
+    def _collect(self, target: Durable, timeout: float | None) -> bool:
+        """Read replies, in order, until ``target`` has its own; False if ``timeout`` s
+        (None: no limit) passed first."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        if not self._recv_lock.acquire(timeout=-1 if timeout is None else max(timeout, 0.0)):
+            return target._done
+        try:
+            while not target._done:
+                if not self._pending:   # only once the writer is gone
+                    self._resolve(target, ("err", self._broken or f"journal writer for {self.path}: reply lost"))
+                    break
+                if deadline is not None:
+                    left = deadline - time.monotonic()
+                    if not select.select([self._rfd], [], [], max(left, 0.0))[0]:
+                        return False
+                reply = self._read_reply()
+                if reply is None:   # EOF: the writer is gone, every pending request failed
+                    code = self._proc.poll()
+                    self._fail(f"journal writer for {self.path} exited" + ("" if code is None else f" (code {code})"))
+                else:
+                    self._resolve(self._pending.popleft(), reply)
+        finally:
+            self._recv_lock.release()
+        return True
+
+    def _read_reply(self) -> tuple | None:
+        head = self._read_exactly(HEADER.size)
+        body = None if head is None else self._read_exactly(HEADER.unpack(head)[0])
+        return None if body is None else pickle.loads(body)
+
+    def _read_exactly(self, n: int) -> bytes | None:
+        parts, left = [], n
+        while left:
+            try:
+                chunk = os.read(self._rfd, left)
+            except OSError:
+                return None
+            if not chunk:
+                return None
+            parts.append(chunk)
+            left -= len(chunk)
+        return b"".join(parts)
+
+    def _fail(self, why: str) -> None:
+        """The writer can take no more requests: every one still pending fails with ``why``."""
+        if self._broken is None:
+            self._broken = why
+        for d in list(self._pending):
+            if not d._done:
+                self._resolve(d, ("err", why))
+        self._pending.clear()
+
+    def _resolve(self, d: Durable, reply: tuple) -> None:
+        d._done = True
+        if reply[0] != "ok":
+            d._error = JournalError(reply[1])
+            if d._deferred:
+                with self._defer_lock:   # not written: still owed, ahead of what came since
+                    self._deferred = d._deferred + self._deferred
+            return
+        value, t_done = reply[1], reply[2]
+        if d._op == "write":
+            rows = d._deferred + (d._rows or [])
+            self.appended += len(rows)
+            self.last_write_ms = 1e3 * (t_done - d._submitted)
+            value = list(range(value - len(rows) + 1, value + 1))[len(d._deferred):] if rows else []
+        d._value = value
 
     # -- writing -------------------------------------------------------------------------
     @staticmethod
@@ -122,23 +266,30 @@ class Journal:
         """Write ``(kind, vehicle, payload)`` events in one durable transaction; their seqs."""
         return self.append_many_async(items).result()
 
-    def append_many_async(self, items: list[tuple[str, int | None, dict[str, Any]]]) -> "Future[list[int]]":
-        """Hand ``items`` (one transaction) to the writer thread and return at once: a
-        future of their seqs, done once they are durable (JournalError if they cannot be).
-        The caller computes meanwhile and must not act on the events before the future is
-        done. The transaction is one SQLite statement, so the writer needs the GIL only
-        to start it and to return (the service lowers the switch interval so that it gets
-        it while the worker computes)."""
+    def append_many_async(self, items: list[tuple[str, int | None, dict[str, Any]]]) -> Durable:
+        """Send ``items`` (one transaction, after the deferred rows) to the writer process and
+        return at once: a :class:`Durable` whose ``result()`` is their seqs once they are
+        durable (JournalError if they cannot be). The caller computes meanwhile and must not
+        act on the events before it has the result."""
         rows = [self._row(*item) for item in items]
-        return self._submit(self._write_deferred_and, rows, time.perf_counter())
+        with self._defer_lock:
+            deferred, self._deferred = self._deferred, []
+        try:
+            return self._request(("write", deferred + rows), Durable(self, "write", rows, deferred,
+                                                                     time.perf_counter()))
+        except BaseException:
+            if deferred:
+                with self._defer_lock:
+                    self._deferred = deferred + self._deferred
+            raise
 
     def defer(self, items: list[tuple[str, int | None, dict[str, Any]]]) -> None:
         """Queue events that need not be durable before anyone acts on them (they can be
-        recomputed from earlier events, like the plans of a step); they are written at the
-        start of the next transaction the writer begins, or by :meth:`flush_deferred` /
-        :meth:`close` (so defer only what follows everything already submitted)."""
+        recomputed from earlier events, like the plans of a step); they lead the next
+        transaction sent, or are written by :meth:`flush_deferred` / :meth:`close` (so
+        defer only what follows everything already submitted)."""
         rows = [self._row(*item) for item in items]
-        with self._defer_lock:   # not through the writer: the caller is on its critical path
+        with self._defer_lock:   # the caller is on its critical path: no request here
             self._deferred = self._deferred + rows
 
     @property
@@ -150,99 +301,50 @@ class Journal:
         if self._deferred:
             self.append_many([])
 
-    def _write_deferred_and(self, rows: list[Row], submitted: float | None = None) -> list[int]:
-        """(writer thread) The deferred rows then ``rows`` in one durable transaction;
-        :attr:`last_write_ms` is set (submission -> durable) before the caller can see it."""
-        with self._defer_lock:
-            deferred, self._deferred = self._deferred, []
-        try:
-            seqs = self._write(deferred + rows)
-        except BaseException:
-            with self._defer_lock:   # not written: still owed
-                self._deferred = deferred + self._deferred
-            raise
-        self.appended += len(deferred) + len(rows)
-        if submitted is not None:
-            self.last_write_ms = 1e3 * (time.perf_counter() - submitted)
-        return seqs[len(deferred):]
-
-    def _write(self, rows: list[Row]) -> list[int]:
-        """Insert ``rows`` in one durable transaction; their seqs. Up to ONE_STATEMENT rows
-        (a step: odometry, bearing, update marker, deferred plans) it is one multi-row
-        INSERT in autocommit mode: one statement, one fsync, one GIL release. Bursts use
-        BEGIN, executemany, COMMIT (one fsync too; only ONE_STATEMENT + 1 distinct
-        statements are ever prepared, so SQLite's statement cache stays small)."""
-        if not rows:
-            return []
-        if self._db is None:
-            raise JournalError(f"journal {self.path} is closed")
-        now = time.time()
-        try:
-            if len(rows) <= ONE_STATEMENT:
-                params: list[Any] = []
-                for kind, vehicle, text in rows:
-                    params += (kind, vehicle, text, now)
-                last = int(self._db.execute(INSERT + ",".join(["(?,?,?,?)"] * len(rows)), params).lastrowid)
-            else:
-                self._db.execute("BEGIN IMMEDIATE")
-                self._db.executemany(INSERT + "(?,?,?,?)", [(k, v, t, now) for k, v, t in rows])
-                last = int(self._db.execute("SELECT last_insert_rowid()").fetchone()[0])
-                self._db.execute("COMMIT")
-        except sqlite3.Error as exc:
-            self._abort()
-            raise JournalError(f"journal write failed: {exc}") from exc
-        except BaseException:
-            self._abort()
-            raise
-        return list(range(last - len(rows) + 1, last + 1))
-
-    def _abort(self) -> None:
-        try:
-            if self._db is not None and self._db.in_transaction:
-                self._db.execute("ROLLBACK")
-        except sqlite3.Error:
-            pass
-
     # -- reading -------------------------------------------------------------------------
+    def _query(self, sql: str, args: tuple = ()) -> list[tuple]:
+        """Run one SQL statement in the writer process, after everything sent before."""
+        return self._request(("query", sql, args), Durable(self, "query")).result()
+
     def events(self, kinds: tuple[str, ...] | None = None) -> Iterator[JournalEvent]:
         """Every durable event in sequence order (optionally only ``kinds``)."""
-        rows = self._run(self._query, "SELECT seq, kind, vehicle, payload, wall FROM events ORDER BY seq", ())
-        for seq, kind, vehicle, payload, wall in rows:
+        for seq, kind, vehicle, payload, wall in self._query("SELECT seq, kind, vehicle, payload, wall FROM events "
+                                                             "ORDER BY seq"):
             if kinds is None or kind in kinds:
                 yield JournalEvent(seq, kind, vehicle, json.loads(payload), wall)
 
     def count(self, kind: str | None = None) -> int:
         if kind is None:
-            return int(self._run(self._query, "SELECT COUNT(*) FROM events", ())[0][0])
-        return int(self._run(self._query, "SELECT COUNT(*) FROM events WHERE kind=?", (kind,))[0][0])
-
-    def _query(self, sql: str, args: tuple) -> list[tuple]:
-        if self._db is None:
-            raise JournalError(f"journal {self.path} is closed")
-        return self._db.execute(sql, args).fetchall()
+            return int(self._query("SELECT COUNT(*) FROM events")[0][0])
+        return int(self._query("SELECT COUNT(*) FROM events WHERE kind=?", (kind,))[0][0])
 
     def close(self) -> None:
-        """Write what is deferred, checkpoint and close (idempotent)."""
-        try:
-            self._run(self._close)
-        except JournalError:
-            pass
-        self._writer.shutdown(wait=True)
+        """Write what is deferred, checkpoint and close; the writer process exits
+        (idempotent; a failed write of the deferred rows is logged by the caller's next
+        replay, not raised here)."""
+        if self._broken is None:
+            try:
+                self.flush_deferred()
+            except JournalError:
+                pass
+            try:
+                self._request(("close",), Durable(self, "close")).result(CLOSE_TIMEOUT)
+            except (JournalError, TimeoutError):
+                pass
+            self._fail(f"journal {self.path} is closed")
+        self._stop_process()
 
-    def _close(self) -> None:
-        if self._db is None:
-            return
+    def _stop_process(self) -> None:
+        for f in (self._proc.stdin, self._proc.stdout):
+            try:
+                f.close()
+            except OSError:
+                pass
         try:
-            if self._deferred:
-                self._write_deferred_and([])
-        except JournalError:
-            pass
-        try:
-            self._db.execute("PRAGMA wal_checkpoint(FULL)")
-        except sqlite3.Error:
-            pass
-        self._db.close()
-        self._db = None
+            self._proc.wait(CLOSE_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
 
     def __enter__(self) -> "Journal":
         return self

@@ -1,12 +1,16 @@
 """service/journal.py and the write-ahead path of the core: the transaction that makes a
 step durable runs on the journal's writer thread while the core computes; the plans are
-deferred and recomputed on restore when a crash lost them. Real SQLite files throughout;
-a failing disk is either a connection whose inserts raise sqlite3.OperationalError or,
-for real, SQLite's own max_page_count at the file's size."""
+deferred and recomputed on restore when a crash lost them. Real SQLite files and the real
+writer process throughout; a failing disk is SQLite refusing writes for real (``PRAGMA
+query_only``, or ``max_page_count`` at the file's size: SQLITE_FULL), a dead writer is a
+killed process."""
 
 from __future__ import annotations
 
 import math
+import os
+import signal
+import threading
 import shutil
 import sqlite3
 import time
@@ -22,24 +26,6 @@ from robustloc.service.core import ServiceCore, journaled_estimator_config, repl
 from robustloc.service.daemon import WATCHDOG, Service
 from robustloc.service.journal import Journal, JournalError
 from test_fuzz_service import FakeOutputs
-
-
-class _Failing:
-    """The journal's connection on a failing disk: every INSERT raises."""
-
-    def __init__(self, db: sqlite3.Connection, message: str = "database or disk is full") -> None:
-        self.db, self.message = db, message
-
-    def execute(self, sql: str, *args):
-        if sql.startswith("INSERT"):
-            raise sqlite3.OperationalError(self.message)
-        return self.db.execute(sql, *args)
-
-    def executemany(self, sql: str, *args):
-        raise sqlite3.OperationalError(self.message)
-
-    def __getattr__(self, name: str):
-        return getattr(self.db, name)
 
 
 def _durable(path: Path) -> list[tuple[str, int | None]]:
@@ -73,17 +59,15 @@ def test_deferred_rows_lead_the_next_transaction_and_survive_close(tmp_path):
         assert [e.payload.get("heading") for e in j.events(("plan",))] == [0.5, 0.7]
 
 
-def test_a_failed_write_raises_keeps_deferred_rows_and_the_next_write_works(tmp_path, monkeypatch):
+def test_a_failed_write_raises_keeps_deferred_rows_and_the_next_write_works(tmp_path):
     path = tmp_path / "j.db"
     with Journal(path) as j:
         j.defer([("plan", 1, {"heading": 0.5})])
-        real = j._db
-
-        monkeypatch.setattr(j, "_db", _Failing(j._db))
-        with pytest.raises(JournalError, match="disk is full"):
+        j._query("PRAGMA query_only=1")   # the writer's connection refuses every write
+        with pytest.raises(JournalError, match="readonly"):
             j.append_many_async([("bearing", 1, {"k": 0})]).result(timeout=5)
         assert _durable(path) == [] and j.deferred == 1 and j.appended == 0
-        monkeypatch.setattr(j, "_db", real)
+        j._query("PRAGMA query_only=0")
         j.append("bearing", {"k": 1}, vehicle=1)
         assert _durable(path) == [("plan", 1), ("bearing", 1)]
     with pytest.raises(JournalError, match="closed"):
@@ -97,12 +81,12 @@ def test_a_really_full_disk_fails_the_write_and_the_journal_recovers(tmp_path):
     with Journal(path) as j:
         j.append("bearing", {"k": 0}, vehicle=1)
         j.defer([("plan", 1, {"heading": 0.5})])
-        pages = j._run(j._query, "PRAGMA page_count", ())[0][0]
-        j._run(j._query, f"PRAGMA max_page_count={pages}", ())
+        pages = j._query("PRAGMA page_count")[0][0]
+        j._query(f"PRAGMA max_page_count={pages}")
         with pytest.raises(JournalError, match="disk is full"):
             j.append_many_async([("bearing", 1, {"k": 1, "pad": "x" * 5000})]).result(timeout=5)
         assert _durable(path) == [("bearing", 1)] and j.deferred == 1 and j.appended == 1
-        j._run(j._query, "PRAGMA max_page_count=1073741823", ())
+        j._query("PRAGMA max_page_count=1073741823")
         j.append("bearing", {"k": 2, "pad": "x" * 5000}, vehicle=1)
     assert _durable(path) == [("bearing", 1), ("plan", 1), ("bearing", 1)]
 
@@ -186,7 +170,7 @@ def test_plans_lost_in_a_crash_after_the_send_are_recomputed_identically_on_rest
         journal.close()
 
 
-def test_a_journal_failure_sends_nothing_and_is_raised(tmp_path, monkeypatch):
+def test_a_journal_failure_sends_nothing_and_is_raised(tmp_path):
     (tmp_path / "j").mkdir()
     rig = OneRover(tmp_path / "j" / "j.db")
     try:
@@ -194,30 +178,26 @@ def test_a_journal_failure_sends_nothing_and_is_raised(tmp_path, monkeypatch):
             rig.step()
         n_sent = len(rig.out.sent)
 
-        monkeypatch.setattr(rig.journal, "_db", _Failing(rig.journal._db, "disk I/O error"))
+        rig.journal._query("PRAGMA query_only=1")
         rig.t_ms += 100
         rig.msg(rig.mav.local_position_ned_encode(rig.t_ms, rig.x, rig.y, 0, 0, 0, 0))
         rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=rig.t_ms / 1000, azimuth=1.0, frame="world",
                                                    sigma=0.1).to_bytes(), rig.now)
-        with pytest.raises(JournalError, match="disk I/O error"):
+        with pytest.raises(JournalError, match="readonly"):
             rig.core.flush(rig.now)
         assert len(rig.out.sent) == n_sent       # nothing commanded on a step that is not durable
     finally:
-        monkeypatch.undo()
         rig.journal.close()
 
 
-def test_service_worker_stops_on_a_journal_failure(tmp_path, monkeypatch):
+def test_service_worker_stops_on_a_journal_failure(tmp_path):
     """Fail-stop in the daemon: a journal failure ends the worker (it is reported, not
     swallowed as a rejected input), and the watchdog then silences the heartbeat."""
     pair = open_zenoh_pair()
     try:
         config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), max_steps=0)
         with Service(config, session=pair.a) as svc:
-            def broken(rows, submitted=None):
-                raise JournalError("journal write failed: disk I/O error")
-
-            monkeypatch.setattr(svc.journal, "_write_deferred_and", broken)
+            svc.journal._query("PRAGMA query_only=1")
             svc._enqueue(("query", "mission", _NoReply(), b'{"command": "pause"}'))
             assert wait_until(lambda: svc.error is not None, 5)
             assert isinstance(svc.error, JournalError)
@@ -259,3 +239,72 @@ def test_replay_rebuilds_the_graph_the_journal_was_written_with(tmp_path):
     assert snaps[-1].source.tolist() == live.tolist()
     _est, other = replay_events(events, defaults)      # the wrong window: not the live graph
     assert other[-1].source.tolist() != live.tolist()
+
+
+def test_a_dead_writer_process_fails_every_write_and_keeps_deferred_rows(tmp_path):
+    path = tmp_path / "j.db"
+    with Journal(path) as j:
+        j.append("bearing", {"k": 0}, vehicle=1)
+        j.defer([("plan", 1, {"heading": 0.5})])
+        pending = j.append_many_async([("bearing", 1, {"k": 1})])
+        assert pending.result(timeout=5)
+        j.defer([("plan", 1, {"heading": 0.6})])
+        j._proc.kill()
+        j._proc.wait(5)
+        with pytest.raises(JournalError, match="exited|gone"):
+            j.append_many_async([("bearing", 1, {"k": 2})]).result(timeout=5)
+        assert j.deferred == 1                      # not written, still owed
+        with pytest.raises(JournalError):
+            j.append("bearing", {"k": 3}, vehicle=1)
+    assert _durable(path) == [("bearing", 1), ("plan", 1), ("bearing", 1)]
+
+
+def test_the_writer_ignores_sigint_and_sigterm_and_exits_with_its_journal(tmp_path):
+    """A Ctrl-C or a service manager signals the whole process group; the journal, not
+    the signal, ends the writer, after it has written what was deferred."""
+    path = tmp_path / "j.db"
+    j = Journal(path)
+    j.append("bearing", {"k": 0}, vehicle=1)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        os.kill(j._proc.pid, sig)
+    j.defer([("plan", 1, {"heading": 0.5})])
+    assert j.append("bearing", {"k": 1}, vehicle=1) == 3
+    j.defer([("plan", 1, {"heading": 0.6})])
+    j.close()
+    assert j._proc.returncode == 0
+    assert _durable(path) == [("bearing", 1), ("plan", 1), ("bearing", 1), ("plan", 1)]
+
+
+def test_threads_appending_at_once_get_distinct_seqs_and_every_row_lands(tmp_path):
+    with Journal(tmp_path / "j.db") as j:
+        got: list[list[int]] = []
+
+        def writer(v: int) -> None:
+            for k in range(50):
+                got.append(j.append_many_async([("bearing", v, {"k": k})]).result(timeout=10))
+
+        threads = [threading.Thread(target=writer, args=(v,)) for v in (1, 2, 3)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        seqs = sorted(s for ss in got for s in ss)
+        assert seqs == list(range(1, 151)) and j.count("bearing") == 150
+        for v in (1, 2, 3):   # each thread's rows in its own call order
+            assert [e.payload["k"] for e in j.events(("bearing",)) if e.vehicle == v] == list(range(50))
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_the_writer_is_kept_off_the_cpu_of_the_thread_that_writes(tmp_path):
+    with Journal(tmp_path / "j.db") as j:
+        allowed = os.sched_getaffinity(0)
+        for cpu in sorted(allowed):
+            os.sched_setaffinity(0, {cpu})    # this thread only (Linux affinity is per thread)
+            try:
+                j.append("bearing", {"cpu": cpu}, vehicle=1)
+                assert os.sched_getaffinity(j._proc.pid) == allowed - {cpu}
+            finally:
+                os.sched_setaffinity(0, allowed)
+    with Journal(tmp_path / "k.db", steer=False) as j:
+        j.append("bearing", {"k": 0}, vehicle=1)
+        assert os.sched_getaffinity(j._proc.pid) == os.sched_getaffinity(0)
