@@ -11,12 +11,20 @@ under them, without the service, so they can be compared from machine to machine
    * *wake, main idle*: a thread blocked on a queue until it runs, the main thread asleep;
    * *wake, main busy*: the same while the main thread runs Python (the woken thread has
      to claim the GIL from it);
-   * *journal write*: a writer thread makes the service's kind of write durable (a
-     multi-row INSERT into SQLite in WAL mode with ``synchronous=FULL``: one fsync) while
-     the main thread runs 2.5 ms of Python, as the worker computes during the write.
-     When did the writer start, when was the write durable, and how much later was it
-     than the same write with the main thread idle? Once with the scheduler free to
-     place both threads, once with the two on different CPUs (``sched_setaffinity``).
+   * *journal write* on a writer **thread** (how the service wrote until the writer
+     became a process): a thread makes the service's kind of write durable (a multi-row
+     INSERT into SQLite in WAL mode with ``synchronous=FULL``: one fsync) while the main
+     thread runs 2.5 ms of Python, as the worker computes during the write. When did the
+     writer start, when was the write durable, and how much later was it than the same
+     write with the main thread idle? Once with the scheduler free to place both threads,
+     once with the two on different CPUs (``sched_setaffinity``).
+   * *journal write* by the service's own :class:`~robustloc.service.journal.Journal`,
+     whose writer is a **process** (its own GIL): durable when, and how long the main
+     thread waits for the reply after its 2.5 ms; kept off the main thread's CPU (the
+     journal's default) and placed by the OS (``steer=False``).
+   * how much Python the main thread gets done in its 2.5 ms during each kind of write,
+     relative to the same 2.5 ms with nothing else running (below 1: the writer took the
+     GIL or the CPU from it).
 
 2. Python factors: one ``linearize`` of the Python ``CustomFactor`` residuals
    (:func:`~robustloc.graphs.factors.azimuth_factor`, :func:`~robustloc.graphs.factors.odometry_factor`)
@@ -45,7 +53,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from robustloc.service.journal import INSERT, SCHEMA
+from robustloc.service.journal import INSERT, SCHEMA, Journal
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -54,10 +62,12 @@ BUSY = 0.0025             # s of Python the main thread runs while the writer wr
 ROWS = [("bearing", 1, "x" * 300, 1.0)] * 4   # about one step's journal rows
 
 
-def _busy(until: float) -> None:
+def _busy(until: float) -> int:
+    """Python work until ``until``; how much got done (fewer if another thread took the GIL)."""
     x = 0
     while time.perf_counter() < until:
         x += 1
+    return x
 
 
 def wake(rounds: int, pause: float, busy: bool) -> np.ndarray:
@@ -110,14 +120,14 @@ def journal_write(rounds: int, pause: float, busy: bool, pinned: bool) -> dict[s
     before = os.sched_getaffinity(0) if pinned else None
     if pinned:
         os.sched_setaffinity(0, {cpus[0]})
-    start, durable = [], []
+    start, durable, work = [], [], []
     try:
         for _ in range(rounds):
             time.sleep(pause)
             t0 = time.perf_counter()
             jobs.put(t0)
             if busy:
-                _busy(t0 + BUSY)
+                work.append(_busy(t0 + BUSY))
             s, d = done.get()
             start.append(s)
             durable.append(d)
@@ -128,7 +138,39 @@ def journal_write(rounds: int, pause: float, busy: bool, pinned: bool) -> dict[s
         th.join()
         db.close()
         tmp.cleanup()
-    return {"start": 1e3 * np.array(start), "durable": 1e3 * np.array(durable)}
+    return {"start": 1e3 * np.array(start), "durable": 1e3 * np.array(durable), "work": np.array(work)}
+
+
+def journal_process(rounds: int, pause: float, steer: bool) -> dict[str, np.ndarray]:
+    """The service's own :class:`~robustloc.service.journal.Journal` (its writer process):
+    a step's rows sent, 2.5 ms of Python here, then the reply. ms from sending until
+    durable (the writer's clock), and from the end of the Python until the reply is read."""
+    tmp = tempfile.TemporaryDirectory(prefix="robustloc-floor-")
+    items = [(kind, vehicle, {"x": text}) for kind, vehicle, text, _wall in ROWS]
+    durable, tail, work = [], [], []
+    try:
+        with Journal(Path(tmp.name) / "j.db", steer=steer) as journal:
+            for _ in range(rounds):
+                time.sleep(pause)
+                t0 = time.perf_counter()
+                pending = journal.append_many_async(items)
+                work.append(_busy(t0 + BUSY))
+                t1 = time.perf_counter()
+                pending.result()
+                tail.append(time.perf_counter() - t1)
+                durable.append(journal.last_write_ms / 1e3)
+    finally:
+        tmp.cleanup()
+    return {"durable": 1e3 * np.array(durable), "tail": 1e3 * np.array(tail), "work": np.array(work)}
+
+
+def python_alone(rounds: int, pause: float) -> np.ndarray:
+    """The same 2.5 ms of Python with nothing else running: the work it gets done."""
+    out = []
+    for _ in range(rounds):
+        time.sleep(pause)
+        out.append(_busy(time.perf_counter() + BUSY))
+    return np.array(out)
 
 
 def factor_costs(n: int = 20000) -> dict[str, float]:
@@ -188,6 +230,9 @@ def main() -> None:
     alone = journal_write(r, pz, busy=False, pinned=False)
     free = journal_write(r, pz, busy=True, pinned=False)
     pinned = journal_write(r, pz, busy=True, pinned=True) if two else None
+    process = journal_process(r, pz, steer=True)
+    unsteered = journal_process(r, pz, steer=False) if two else None
+    base = float(np.median(python_alone(r, pz)))
     costs = factor_costs()
     calls = python_factor_calls()
     med = lambda v: float(np.median(v))  # noqa: E731
@@ -204,6 +249,22 @@ def main() -> None:
                  ("main busy 2.5 ms, different CPUs: durable", pinned["durable"])]
     for name, v in rows:
         print(f"  {name:<50}{med(v):>9.3f}{np.percentile(v, 90):>9.3f}")
+    procs = [("writer process (the journal's), kept off this CPU", process)]
+    if unsteered is not None:
+        procs.append(("writer process, placed by the OS", unsteered))
+    print(f"{'journal write, main busy 2.5 ms':<52}{'p50 ms':>9}{'p90 ms':>9}")
+    for name, v in procs:
+        print(f"  {name}")
+        print(f"    {'durable':<48}{med(v['durable']):>9.3f}{np.percentile(v['durable'], 90):>9.3f}")
+        print(f"    {'reply read after the Python (the wait)':<48}{med(v['tail']):>9.3f}{np.percentile(v['tail'], 90):>9.3f}")
+    print(f"{'Python done in the 2.5 ms, vs nothing else running':<52}{'p50':>9}")
+    speed = [("writer thread, threads free", free["work"]), ("writer process, kept off this CPU", process["work"])]
+    if pinned is not None:
+        speed.insert(1, ("writer thread, different CPUs", pinned["work"]))
+    if unsteered is not None:
+        speed.append(("writer process, placed by the OS", unsteered["work"]))
+    for name, v in speed:
+        print(f"  {name:<50}{med(v) / base:>9.3f}")
     print(f"{'factor linearize':<52}{'us':>9}")
     for name, us in costs.items():
         print(f"  {name:<50}{us:>9.1f}")
@@ -216,6 +277,15 @@ def main() -> None:
               "write_busy_free_start_p50_ms": round(med(free["start"]), 3),
               "write_busy_pinned_p50_ms": None if pinned is None else round(med(pinned["durable"]), 3),
               "write_busy_pinned_start_p50_ms": None if pinned is None else round(med(pinned["start"]), 3),
+              "write_process_p50_ms": round(med(process["durable"]), 3),
+              "write_process_wait_p50_ms": round(med(process["tail"]), 3),
+              "write_process_unsteered_p50_ms": None if unsteered is None else round(med(unsteered["durable"]), 3),
+              "write_process_unsteered_wait_p50_ms": None if unsteered is None else round(med(unsteered["tail"]), 3),
+              "python_speed_vs_alone": {"thread_free": round(med(free["work"]) / base, 3),
+                                        "thread_pinned": None if pinned is None else round(med(pinned["work"]) / base, 3),
+                                        "process": round(med(process["work"]) / base, 3),
+                                        "process_unsteered": None if unsteered is None else
+                                        round(med(unsteered["work"]) / base, 3)},
               "linearize_us": {k: round(v, 2) for k, v in costs.items()},
               "python_factor_calls_per_step": {k: round(v, 2) for k, v in calls.items()},
               "busy_ms": BUSY * 1e3, "rounds": r, "pause_s": pz}

@@ -129,6 +129,7 @@ class Journal:
         self._recv_lock = threading.Lock()     # one reader of replies at a time
         self._defer_lock = threading.Lock()
         self._pending: collections.deque[Durable] = collections.deque()
+        self._rbuf = bytearray()               # replies read but not yet taken
         self._deferred: list[Row] = []     # rows written at the start of the next transaction
         self._broken: str | None = None    # why the writer process can take no more requests
         self.appended = 0
@@ -194,7 +195,7 @@ class Journal:
                 if not self._pending:   # only once the writer is gone
                     self._resolve(target, ("err", self._broken or f"journal writer for {self.path}: reply lost"))
                     break
-                if deadline is not None:
+                if deadline is not None and not self._reply_buffered():
                     left = deadline - time.monotonic()
                     if not select.select([self._rfd], [], [], max(left, 0.0))[0]:
                         return False
@@ -209,22 +210,25 @@ class Journal:
         return True
 
     def _read_reply(self) -> tuple | None:
-        head = self._read_exactly(HEADER.size)
-        body = None if head is None else self._read_exactly(HEADER.unpack(head)[0])
-        return None if body is None else pickle.loads(body)
-
-    def _read_exactly(self, n: int) -> bytes | None:
-        parts, left = [], n
-        while left:
+        """The next reply (one ``os.read`` when it is already in), None at EOF."""
+        buf = self._rbuf
+        while True:
+            if len(buf) >= HEADER.size:
+                end = HEADER.size + HEADER.unpack_from(buf)[0]
+                if len(buf) >= end:
+                    reply = pickle.loads(buf[HEADER.size:end])
+                    del buf[:end]
+                    return reply
             try:
-                chunk = os.read(self._rfd, left)
+                chunk = os.read(self._rfd, 1 << 16)
             except OSError:
                 return None
             if not chunk:
                 return None
-            parts.append(chunk)
-            left -= len(chunk)
-        return b"".join(parts)
+            buf += chunk
+
+    def _reply_buffered(self) -> bool:
+        return len(self._rbuf) >= HEADER.size and len(self._rbuf) >= HEADER.size + HEADER.unpack_from(self._rbuf)[0]
 
     def _fail(self, why: str) -> None:
         """The writer can take no more requests: every one still pending fails with ``why``."""
