@@ -21,10 +21,7 @@ under them, without the service, so they can be compared from machine to machine
    * *journal write* by the service's own :class:`~robustloc.service.journal.Journal`,
      whose writer is a **process** (its own GIL): durable when, and how long the main
      thread waits for the reply after its 2.5 ms; kept off the main thread's CPU (the
-     journal's default) and placed by the OS (``steer=False``).
-   * how much Python the main thread gets done in its 2.5 ms during each kind of write,
-     relative to the same 2.5 ms with nothing else running (below 1: the writer took the
-     GIL or the CPU from it).
+     journal's default) and placed by the OS (``steer=False``), alternating round by round.
 
 2. Python factors: one ``linearize`` of the Python ``CustomFactor`` residuals
    (:func:`~robustloc.graphs.factors.azimuth_factor`, :func:`~robustloc.graphs.factors.odometry_factor`)
@@ -62,12 +59,10 @@ BUSY = 0.0025             # s of Python the main thread runs while the writer wr
 ROWS = [("bearing", 1, "x" * 300, 1.0)] * 4   # about one step's journal rows
 
 
-def _busy(until: float) -> int:
-    """Python work until ``until``; how much got done (fewer if another thread took the GIL)."""
+def _busy(until: float) -> None:
     x = 0
     while time.perf_counter() < until:
         x += 1
-    return x
 
 
 def wake(rounds: int, pause: float, busy: bool) -> np.ndarray:
@@ -120,14 +115,14 @@ def journal_write(rounds: int, pause: float, busy: bool, pinned: bool) -> dict[s
     before = os.sched_getaffinity(0) if pinned else None
     if pinned:
         os.sched_setaffinity(0, {cpus[0]})
-    start, durable, work = [], [], []
+    start, durable = [], []
     try:
         for _ in range(rounds):
             time.sleep(pause)
             t0 = time.perf_counter()
             jobs.put(t0)
             if busy:
-                work.append(_busy(t0 + BUSY))
+                _busy(t0 + BUSY)
             s, d = done.get()
             start.append(s)
             durable.append(d)
@@ -138,39 +133,36 @@ def journal_write(rounds: int, pause: float, busy: bool, pinned: bool) -> dict[s
         th.join()
         db.close()
         tmp.cleanup()
-    return {"start": 1e3 * np.array(start), "durable": 1e3 * np.array(durable), "work": np.array(work)}
+    return {"start": 1e3 * np.array(start), "durable": 1e3 * np.array(durable)}
 
 
-def journal_process(rounds: int, pause: float, steer: bool) -> dict[str, np.ndarray]:
+def journal_process(rounds: int, pause: float, two: bool) -> dict[str, dict[str, np.ndarray]]:
     """The service's own :class:`~robustloc.service.journal.Journal` (its writer process):
     a step's rows sent, 2.5 ms of Python here, then the reply. ms from sending until
-    durable (the writer's clock), and from the end of the Python until the reply is read."""
+    durable (the writer's clock), and from the end of the Python until the reply is read;
+    with the writer kept off this CPU (the default) and, alternating round by round, with
+    a second journal whose writer the OS places (``steer=False``; only with two CPUs)."""
     tmp = tempfile.TemporaryDirectory(prefix="robustloc-floor-")
     items = [(kind, vehicle, {"x": text}) for kind, vehicle, text, _wall in ROWS]
-    durable, tail, work = [], [], []
+    kinds = ("steered", "unsteered") if two else ("steered",)
+    out = {k: {"durable": [], "tail": []} for k in kinds}
+    journals = {k: Journal(Path(tmp.name) / f"{k}.db", steer=k == "steered") for k in kinds}
     try:
-        with Journal(Path(tmp.name) / "j.db", steer=steer) as journal:
-            for _ in range(rounds):
+        for _ in range(rounds):
+            for k in kinds:
                 time.sleep(pause)
                 t0 = time.perf_counter()
-                pending = journal.append_many_async(items)
-                work.append(_busy(t0 + BUSY))
+                pending = journals[k].append_many_async(items)
+                _busy(t0 + BUSY)
                 t1 = time.perf_counter()
                 pending.result()
-                tail.append(time.perf_counter() - t1)
-                durable.append(journal.last_write_ms / 1e3)
+                out[k]["tail"].append(time.perf_counter() - t1)
+                out[k]["durable"].append(journals[k].last_write_ms / 1e3)
     finally:
+        for j in journals.values():
+            j.close()
         tmp.cleanup()
-    return {"durable": 1e3 * np.array(durable), "tail": 1e3 * np.array(tail), "work": np.array(work)}
-
-
-def python_alone(rounds: int, pause: float) -> np.ndarray:
-    """The same 2.5 ms of Python with nothing else running: the work it gets done."""
-    out = []
-    for _ in range(rounds):
-        time.sleep(pause)
-        out.append(_busy(time.perf_counter() + BUSY))
-    return np.array(out)
+    return {k: {m: 1e3 * np.array(v) for m, v in d.items()} for k, d in out.items()}
 
 
 def factor_costs(n: int = 20000) -> dict[str, float]:
@@ -230,9 +222,8 @@ def main() -> None:
     alone = journal_write(r, pz, busy=False, pinned=False)
     free = journal_write(r, pz, busy=True, pinned=False)
     pinned = journal_write(r, pz, busy=True, pinned=True) if two else None
-    process = journal_process(r, pz, steer=True)
-    unsteered = journal_process(r, pz, steer=False) if two else None
-    base = float(np.median(python_alone(r, pz)))
+    procs = journal_process(r, pz, two)
+    process, unsteered = procs["steered"], procs.get("unsteered")
     costs = factor_costs()
     calls = python_factor_calls()
     med = lambda v: float(np.median(v))  # noqa: E731
@@ -257,14 +248,6 @@ def main() -> None:
         print(f"  {name}")
         print(f"    {'durable':<48}{med(v['durable']):>9.3f}{np.percentile(v['durable'], 90):>9.3f}")
         print(f"    {'reply read after the Python (the wait)':<48}{med(v['tail']):>9.3f}{np.percentile(v['tail'], 90):>9.3f}")
-    print(f"{'Python done in the 2.5 ms, vs nothing else running':<52}{'p50':>9}")
-    speed = [("writer thread, threads free", free["work"]), ("writer process, kept off this CPU", process["work"])]
-    if pinned is not None:
-        speed.insert(1, ("writer thread, different CPUs", pinned["work"]))
-    if unsteered is not None:
-        speed.append(("writer process, placed by the OS", unsteered["work"]))
-    for name, v in speed:
-        print(f"  {name:<50}{med(v) / base:>9.3f}")
     print(f"{'factor linearize':<52}{'us':>9}")
     for name, us in costs.items():
         print(f"  {name:<50}{us:>9.1f}")
@@ -281,11 +264,6 @@ def main() -> None:
               "write_process_wait_p50_ms": round(med(process["tail"]), 3),
               "write_process_unsteered_p50_ms": None if unsteered is None else round(med(unsteered["durable"]), 3),
               "write_process_unsteered_wait_p50_ms": None if unsteered is None else round(med(unsteered["tail"]), 3),
-              "python_speed_vs_alone": {"thread_free": round(med(free["work"]) / base, 3),
-                                        "thread_pinned": None if pinned is None else round(med(pinned["work"]) / base, 3),
-                                        "process": round(med(process["work"]) / base, 3),
-                                        "process_unsteered": None if unsteered is None else
-                                        round(med(unsteered["work"]) / base, 3)},
               "linearize_us": {k: round(v, 2) for k, v in costs.items()},
               "python_factor_calls_per_step": {k: round(v, 2) for k, v in calls.items()},
               "busy_ms": BUSY * 1e3, "rounds": r, "pause_s": pz}
