@@ -239,7 +239,7 @@ def main() -> None:
                     ("service: input -> target", r["service_ms"]),
                     ("overhead (loop-ping-comp) **", r["overhead"])):
         print(f"{name:<28}{p(v, 50):>9.3f}{p(v, 99):>9.3f}{np.nanmax(v):>9.3f}")
-    print("* on the journal's writer thread, overlapping the computation")
+    print("* in the journal's writer process, overlapping the computation")
     print("** per step: loop - its ping - (its update + plan)")
     n = len(r["lat"])
     by_graph = {}

@@ -45,6 +45,9 @@ class Recorder:
         if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
             self.target = (float(msg.x), float(msg.y))
 
+    def commands_sent(self) -> None:
+        pass
+
 
 class Rover:
     def __init__(self, journal: Journal, criterion: str, lag: int = 10) -> None:

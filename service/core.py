@@ -70,6 +70,7 @@ MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (w
 class Outputs(Protocol):
     def publish(self, topic: str, payload: bytes) -> None: ...   # "estimate" | "plan" | "diagnostics"
     def send(self, vehicle: int, msg: Any) -> None: ...          # a pymavlink message to the vehicle
+    def commands_sent(self) -> None: ...   # a target was handed over: let it go out before anything else
 
 
 # ------------------------------------------------------------------------------ estimator glue
@@ -469,8 +470,8 @@ class ServiceCore:
         turn, each seeing the others' pending moves), and only then publish and command.
 
         Write-ahead with the fsync off the critical path: the staged events and the update
-        marker (with the planning inputs, :meth:`_plan_from`) are made durable on the
-        journal's writer thread *while* the estimator and the planner compute here
+        marker (with the planning inputs, :meth:`_plan_from`) are made durable by the
+        journal's writer process *while* the estimator and the planner compute here
         (:meth:`Journal.append_many_async`); nothing is sent before they are durable.
         The plans are deferred into the next transaction: they are a function of what is
         already durable, and a restart that finds them missing recomputes them
@@ -714,6 +715,7 @@ class ServiceCore:
         self.out.send(vs.vehicle, self.mav.set_position_target_local_ned_encode(
             int(1000 * (vs.telemetry_time if vs.telemetry else 0.0)) & 0xFFFFFFFF, vs.vehicle, 1,
             M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK, x, y, 0.0, 0, 0, 0, 0, 0, 0, 0, 0))
+        self.out.commands_sent()
 
     def plan(self, vs: VehicleState) -> tuple[float, str, float]:
         """Choose the next heading of ``vs``: (heading rad, criterion used, score)."""

@@ -22,6 +22,7 @@ import ctypes
 import json
 import logging
 import math
+import os
 import queue
 import sys
 import threading
@@ -80,6 +81,14 @@ class _ZenohOutputs:
 
     def send(self, vehicle: int, msg: Any) -> None:
         self.svc.links[vehicle].send(msg)
+
+    def commands_sent(self) -> None:
+        """Yield this CPU once after a target's put: Zenoh's transmit thread, woken by the
+        put, was queued on it (Linux wakes a task on its waker's CPU) and would otherwise
+        send the target only after the worker's publishing and bookkeeping
+        (``benchmarks/loop.py``, alternating runs: the transport beyond the ping 0.20-0.22 ms
+        with the yield, 0.31-0.32 without)."""
+        os.sched_yield()
 
 
 class Service:

@@ -57,12 +57,18 @@ class FakeOutputs:
     def __init__(self) -> None:
         self.published: Counter = Counter()
         self.sent: list = []
+        self.order: list[str] = []   # calls in order: "send TYPE", "commands_sent", or the topic published
 
     def publish(self, topic: str, payload: bytes) -> None:
         self.published[topic] += 1
+        self.order.append(topic)
 
     def send(self, vehicle: int, msg) -> None:
         self.sent.append((vehicle, msg))
+        self.order.append(f"send {msg.get_type()}")
+
+    def commands_sent(self) -> None:
+        self.order.append("commands_sent")
 
 
 class Rig:

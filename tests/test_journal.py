@@ -1,5 +1,5 @@
 """service/journal.py and the write-ahead path of the core: the transaction that makes a
-step durable runs on the journal's writer thread while the core computes; the plans are
+step durable runs in the journal's writer process while the core computes; the plans are
 deferred and recomputed on restore when a crash lost them. Real SQLite files and the real
 writer process throughout; a failing disk is SQLite refusing writes for real (``PRAGMA
 query_only``, or ``max_page_count`` at the file's size: SQLITE_FULL), a dead writer is a
@@ -12,6 +12,8 @@ import os
 import signal
 import threading
 import shutil
+import subprocess
+import sys
 import sqlite3
 import time
 from pathlib import Path
@@ -308,3 +310,49 @@ def test_the_writer_is_kept_off_the_cpu_of_the_thread_that_writes(tmp_path):
     with Journal(tmp_path / "k.db", steer=False) as j:
         j.append("bearing", {"k": 0}, vehicle=1)
         assert os.sched_getaffinity(j._proc.pid) == os.sched_getaffinity(0)
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"   # exited, not yet reaped
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_the_writer_exits_when_its_service_is_killed_and_what_it_acknowledged_is_durable(tmp_path):
+    path = tmp_path / "j.db"
+    code = ("import sys; from robustloc.service.journal import Journal; j = Journal(sys.argv[1]); "
+            "j.append('bearing', {'k': 0}, vehicle=1); print(j._proc.pid, flush=True); sys.stdin.read()")
+    parent = subprocess.Popen([sys.executable, "-c", code, str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        writer = int(parent.stdout.readline())
+        assert not _gone(writer)
+        parent.kill()                      # SIGKILL: no close, no atexit
+        parent.wait(10)
+        assert wait_until(lambda: _gone(writer), 10)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+    assert _durable(path) == [("bearing", 1)]
+
+
+def test_a_step_hands_over_its_target_before_it_publishes_anything(tmp_path):
+    """The target is what the loop's latency is made of: it goes out (and the outputs are
+    told so, to let the transport send it now) before the plan and the estimate."""
+    (tmp_path / "j").mkdir()
+    rig = OneRover(tmp_path / "j" / "j.db")
+    try:
+        for _ in range(4):
+            rig.out.order.clear()
+            rig.step()
+            order = rig.out.order
+            target = "send SET_POSITION_TARGET_LOCAL_NED"
+            assert order.count(target) == 1 and order.count("commands_sent") == 1, order
+            i = order.index(target)
+            assert order[i + 1] == "commands_sent"
+            assert order.index("plan") > i + 1 and order.index("estimate") > i + 1
+    finally:
+        rig.journal.close()
