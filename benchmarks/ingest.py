@@ -12,9 +12,10 @@ dropping) can put them. The mission is paused so the vehicles stay put: every be
 lands on the current pose, a stationary goniometer streaming at full rate.
 
 Reports accepted bearings per second (published, accepted and journaled counts must be
-equal: zero loss of valid samples), RSS growth of the service's process over the run, and, last,
-one JSON line ``{"accepted_per_s", "published", "accepted", "journaled", "lost",
-"rss_growth_mb", ...}``.
+equal: zero loss of valid samples), RSS growth of the service's process over the run (and
+of the journal's writer process, which is the service's too), and, last, one JSON line
+``{"accepted_per_s", "published", "accepted", "journaled", "lost", "rss_growth_mb",
+"writer_rss_growth_mb", "service_and_writer_rss_growth_mb", ...}``.
 """
 
 from __future__ import annotations
@@ -53,8 +54,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def rss_mb() -> float:
-    with open("/proc/self/status") as fh:
+def rss_mb(pid: int | str = "self") -> float:
+    with open(f"/proc/{pid}/status") as fh:
         for line in fh:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
@@ -148,7 +149,8 @@ def main() -> None:
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline and not all(vs.registered for vs in svc.core.vehicles.values()):
                 time.sleep(0.01)
-            rss0 = settled_rss_mb()
+            writer = svc.journal._proc.pid   # the journal's writer process is the service's too
+            rss0, wrss0 = settled_rss_mb(), rss_mb(writer)
             t0 = time.perf_counter()
             child.stdin.write("go\n")
             child.stdin.flush()
@@ -166,7 +168,7 @@ def main() -> None:
                     break
                 time.sleep(0.02)
             t_all = time.perf_counter() - t0
-            rss1 = rss_mb()
+            rss1, wrss1 = rss_mb(), rss_mb(writer)
             rss2 = settled_rss_mb()
             accepted = svc.core.counters.get("bearing.accepted", 0)
             rejected = sum(v for k, v in svc.core.counters.items() if k.startswith("rejected."))
@@ -192,10 +194,14 @@ def main() -> None:
           f"{1e6 * (rss1 - rss0) / max(accepted, 1):.0f} bytes per accepted bearing); retained after gc + "
           f"malloc_trim: +{rss2 - rss0:.1f} MB ({1e6 * (rss2 - rss0) / max(accepted, 1):.0f} bytes per bearing); "
           f"the vehicles' process: +{pub['rss_growth_mb']:.1f} MB")
+    print(f"the journal's writer process: {wrss0:.1f} MB -> {wrss1:.1f} MB (+{wrss1 - wrss0:.1f} MB); "
+          f"service and writer together: +{rss1 - rss0 + wrss1 - wrss0:.1f} MB")
     print(json.dumps({"accepted_per_s": round(rate, 1), "published": published, "accepted": accepted,
                       "journaled": journaled, "lost": lost, "dropped": dropped, "rejected": rejected,
                       "rss_growth_mb": round(rss1 - rss0, 2),
                       "rss_retained_mb": round(rss2 - rss0, 2),
+                      "writer_rss_growth_mb": round(wrss1 - wrss0, 2),
+                      "service_and_writer_rss_growth_mb": round(rss1 - rss0 + wrss1 - wrss0, 2),
                       "publisher_rss_growth_mb": round(pub["rss_growth_mb"], 2), "updates": updates,
                       "seconds": args.seconds, "rate": args.rate or "max"}))
 
