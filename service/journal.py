@@ -165,16 +165,17 @@ class Journal:
             try:
                 while view:
                     view = view[os.write(self._wfd, view):]
-            except OSError as exc:
+            except OSError as exc:   # the writer is gone: whoever reads next sees its EOF
                 self._pending.pop()
-                self._fail(f"journal writer for {self.path} is gone ({exc})")
+                self._broken = self._broken or f"journal writer for {self.path} is gone ({exc})"
                 raise JournalError(self._broken) from exc
         return durable
 
     def _keep_writer_off_this_cpu(self) -> None:
         """Let the writer run anywhere but here: woken by this thread, Linux would queue
-        it on this CPU behind the computation (about 1 ms later, measured by
-        ``benchmarks/floor.py``)."""
+        it on this CPU behind the computation (``benchmarks/floor.py``: durable 2.9 ms
+        into 2.5 ms of Python, against 1.5 ms kept off). One syscall, only when this
+        thread has moved to another CPU since the last write."""
         cpu = _sched_getcpu()
         if cpu == self._kept_off or cpu < 0:
             return
