@@ -65,6 +65,8 @@ MIN_MOVE = 1e-3         # fraction of a step below which telemetry jitter is not
 MAX_PAYLOAD = 64 * 1024  # bytes of a bearing or request payload; larger ones are refused unparsed
 MAX_COORDINATE = 1e7    # m: |x|, |y| of LOCAL_POSITION_NED beyond this are implausible (Earth ~6.4e6 m)
 MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (while the link is up)
+REBOOT_CONFIRM = 2.0    # s wall of telemetry only behind the newest sample before it counts as a reboot
+REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered burst is neither)
 
 
 class Outputs(Protocol):
@@ -134,8 +136,8 @@ def replay_events(events, config: ServiceConfig):
 @dataclass
 class VehicleState:
     vehicle: int
-    link: str = "waiting"            # waiting | configuring | ready | lost
-    phase: str = "idle"              # idle | moving | awaiting-bearing | done
+    link: str = "waiting"            # waiting | configuring | ready | lost | rebooted
+    phase: str = "idle"              # idle | moving | awaiting-bearing | done | out (rebooted)
     hb_wall: float | None = None
     mode: int | None = None
     armed: bool = False
@@ -157,6 +159,9 @@ class VehicleState:
     plan_time: float | None = None   # vehicle time of a target restored from the journal
     early: list = field(default_factory=list)   # Bearings received before the first position
     resume_pending: bool = False     # restored target: resume on the first telemetry sample
+    back_since: float | None = None  # wall of the first of the samples on a restarted clock
+    clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
+    back_count: int = 0
     accepted: dict = field(default_factory=dict)    # (time, azimuth) -> time, duplicate check
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
@@ -371,6 +376,9 @@ class ServiceCore:
         if vs is None:
             self.reject("bearing", f"unknown vehicle {b.vehicle}")
             return
+        if vs.link == "rebooted":
+            self.reject("bearing", f"vehicle {b.vehicle} rebooted: its bearings are not used", publish=False)
+            return
         if key_vehicle is not None and key_vehicle != b.vehicle:
             self.reject("bearing", f"vehicle {b.vehicle} published on vehicle {key_vehicle}'s key")
             return
@@ -563,14 +571,23 @@ class ServiceCore:
                 log.info("vehicle %d heartbeat %s", vehicle, "back" if vs.link == "lost" else "seen")
                 if vs.link == "lost":
                     self.counters["vehicle.heartbeat_back"] += 1
+                # after a lost link, or a restart of ours with its telemetry restored from the
+                # journal, the vehicle may have rebooted meanwhile: see its clock go on first
+                vs.clock_checked = not vs.telemetry
                 vs.link = "configuring"
             if vs.link == "configuring":
                 self._configure(vs, now)
             elif vs.link == "ready" and (vs.mode != GUIDED or not vs.armed):
                 log.warning("vehicle %d left GUIDED/armed (mode %s armed %s)", vehicle, vs.mode, vs.armed)
                 vs.link = "configuring"
+                # a failsafe, a pilot, or a reboot: set GUIDED and arm again only once a
+                # telemetry sample shows the vehicle's clock went on (after a reboot it does not)
+                vs.clock_checked = not vs.telemetry
                 self._configure(vs, now)
         elif mtype == "LOCAL_POSITION_NED":
+            if vs.link == "rebooted":
+                self.counters["mavlink.telemetry_after_reboot"] += 1
+                return
             t, x, y = msg.time_boot_ms / 1000.0, float(msg.x), float(msg.y)
             if not (math.isfinite(x) and math.isfinite(y)):
                 self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED not finite")
@@ -580,12 +597,18 @@ class ServiceCore:
                 return
             if vs.telemetry and t < vs.telemetry_time:
                 self.counters["mavlink.telemetry_out_of_order"] += 1
+                self._clock_back(vs, t, now)
                 return
             if vs.telemetry and vs.link != "lost" and t > vs.telemetry_time + MAX_TELEMETRY_JUMP:
                 self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED time {t:.3f} s jumps "
                                        f"{t - vs.telemetry_time:.0f} s ahead")
                 return
+            vs.back_since, vs.back_count = None, 0
             vs.telemetry.append((t, x, y))
+            if not vs.clock_checked:
+                vs.clock_checked = True
+                if vs.link == "configuring":
+                    self._configure(vs, now)
             if not vs.registered:
                 self._register(vs, t, x, y)
                 early, vs.early = vs.early, []
@@ -614,6 +637,37 @@ class ServiceCore:
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
             log.debug("vehicle %d: %s", vehicle, text.rstrip("\x00"))
 
+    def _clock_back(self, vs: VehicleState, t: float, now: float) -> None:
+        """A telemetry sample behind the newest: reordered, re-delivered (a burst, after a
+        restart), or the vehicle's clock restarted. Only samples that keep coming behind for
+        REBOOT_CONFIRM s of wall time (and REBOOT_SAMPLES of them, none in order between:
+        a live stream is never that far out of order) are a reboot: then the vehicle's
+        clock, and with it its poses and bearings, can no longer be tied to its track, and
+        after a reboot an autopilot may also have a new local origin. The vehicle leaves the
+        mission (:meth:`_rebooted`)."""
+        if vs.back_since is None:
+            vs.back_since, vs.back_count = now, 0
+        vs.back_count += 1
+        if vs.back_count >= REBOOT_SAMPLES and now - vs.back_since >= REBOOT_CONFIRM:
+            self._rebooted(vs, t, now)
+
+    def _rebooted(self, vs: VehicleState, t: float, now: float) -> None:
+        """Take a rebooted vehicle out: never commanded again (not even to GUIDED and armed,
+        which a heartbeat after the reboot would otherwise start), its bearings refused,
+        reported (``link`` rebooted, ``vehicle.rebooted``, health degraded). The mission goes
+        on with the others; with none left it stops."""
+        log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, vs.telemetry_time)
+        self.counters["vehicle.rebooted"] += 1
+        vs.link, vs.phase, vs.target, vs.arrival_time = "rebooted", "out", None, None
+        vs.held = []
+        self.reject("vehicle", f"vehicle {vs.vehicle} rebooted (its clock went back from {vs.telemetry_time:.1f} s "
+                               f"to {t:.1f} s): out of the mission, no longer commanded")
+        if self.mission in ("running", "paused"):
+            if all(o.phase == "out" for o in self.vehicles.values()):
+                self._set_mission("stopped", "every vehicle rebooted")
+            else:
+                self._check_completion()
+
     def _register(self, vs: VehicleState, t: float, x: float, y: float) -> None:
         ev = {"vehicle": vs.vehicle, "start": [x, y, vs.yaw], "time": t}
         self.journal.append("vehicle", ev, vehicle=vs.vehicle)
@@ -623,6 +677,8 @@ class ServiceCore:
 
     # -- mission controller -----------------------------------------------------------
     def _configure(self, vs: VehicleState, now: float) -> None:
+        if not vs.clock_checked:
+            return   # until a telemetry sample in order (:meth:`handle_mavlink`)
         if vs.mode == GUIDED and vs.armed:
             vs.link = "ready"
             log.info("vehicle %d ready (GUIDED, armed)", vs.vehicle)
@@ -642,7 +698,7 @@ class ServiceCore:
                 vs.vehicle, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
 
     def _resume_vehicle(self, vs: VehicleState, now: float) -> None:
-        if vs.phase == "done" or not vs.registered:
+        if vs.phase in ("done", "out") or not vs.registered:
             return
         if vs.phase == "moving" and vs.target is not None:
             if not vs.telemetry:
@@ -672,8 +728,14 @@ class ServiceCore:
                 other.phase = "done"
             self._set_mission("completed", f"covariance budget met: sigma_max <= {self.config.covariance_budget} m")
             return
-        if all(o.phase == "done" for o in self.vehicles.values()):
-            self._set_mission("completed", f"step budget met: {self.config.max_steps} steps per vehicle")
+        self._check_completion()
+
+    def _check_completion(self) -> None:
+        phases = [o.phase for o in self.vehicles.values()]
+        if "done" in phases and all(p in ("done", "out") for p in phases):
+            out = [o.vehicle for o in self.vehicles.values() if o.phase == "out"]
+            self._set_mission("completed", f"step budget met: {self.config.max_steps} steps per vehicle"
+                              + (f" (vehicles {out} rebooted and left)" if out else ""))
 
     def _can_plan(self, vs: VehicleState) -> bool:
         return vs.phase == "idle" and vs.link == "ready" and self.mission == "running" and bool(vs.telemetry)
@@ -774,7 +836,8 @@ class ServiceCore:
     def tick(self, now: float) -> None:
         """Periodic work: heartbeat loss, command retries, arrival and bearing timeouts."""
         for vs in self.vehicles.values():
-            if vs.hb_wall is not None and vs.link != "lost" and now - vs.hb_wall > self.config.heartbeat_timeout:
+            if vs.hb_wall is not None and vs.link not in ("lost", "rebooted") and \
+                    now - vs.hb_wall > self.config.heartbeat_timeout:
                 vs.link = "lost"
                 self.counters["vehicle.heartbeat_lost"] += 1
                 self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - vs.hb_wall:.1f} s: "
@@ -895,9 +958,10 @@ class ServiceCore:
     def health(self, worker_alive: bool) -> dict[str, Any]:
         now = self.clock()
         lost = [v for v, vs in self.vehicles.items() if vs.link == "lost"]
-        status = "ok" if worker_alive and not lost else "degraded"
+        rebooted = [v for v, vs in self.vehicles.items() if vs.link == "rebooted"]
+        status = "ok" if worker_alive and not lost and not rebooted else "degraded"
         return {"status": status, "worker_alive": worker_alive, "mission": self.mission,
-                "vehicles_lost": lost, "uptime_s": round(now - self.started_wall, 3),
+                "vehicles_lost": lost, "vehicles_rebooted": rebooted, "uptime_s": round(now - self.started_wall, 3),
                 "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),
                 "estimator_failures": self.counters.get("estimator.failures", 0)}
 

@@ -289,6 +289,8 @@ class Rover:
         self.rejected_sysid = 0
 
         self.time_us = 0
+        self.boot_us = 0     # sim time of the last (re)boot: time_boot_ms counts from here
+        self.reboots = 0
         self.mode = int(self.params["INITIAL_MODE"]) if int(self.params["INITIAL_MODE"]) in MODES else MANUAL
         self.armed = False
         self.home = scenario.start_array.copy()
@@ -351,7 +353,34 @@ class Rover:
 
     @property
     def time_ms(self) -> int:
-        return self.time_us // 1000
+        """The autopilot's boot clock (``time_boot_ms``, and the bearings' time): from 0 at
+        each (re)boot; the simulation itself runs on :attr:`time_us`, which never goes back."""
+        return (self.time_us - self.boot_us) // 1000
+
+    def reboot(self, wall: float) -> None:
+        """What ArduPilot does on MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (param1 = 1): the
+        vehicle stops where it is, the boot clock restarts from 0, and it comes back
+        disarmed in INITIAL_MODE with its stream rates from the parameters (GCS-set message
+        intervals are gone). The local frame keeps its origin (the SITL's EKF origin is the
+        fixed home, as with a GPS origin that is the same after the reboot)."""
+        self.text(M.MAV_SEVERITY_INFO, "Rebooting")
+        self._stop(report=False)
+        self.armed = False
+        self.velocity = np.zeros(2)
+        self.speed_override = None
+        self.failsafe_triggered = False
+        self.gcs_last_seen = None
+        self.boot_us = self.time_us
+        self.reboots += 1
+        mode = int(self.params["INITIAL_MODE"])
+        self.mode = mode if mode in MODES else MANUAL
+        self.intervals = {"HEARTBEAT": 1_000_000}
+        for pname in _STREAM_PARAMS:
+            self._apply_stream_param(pname)
+        self._last_emit = {}
+        self._last_stationary_bearing = None
+        self._truth("reboot")
+        self.start(wall)
 
     @property
     def busy(self) -> bool:
@@ -696,6 +725,12 @@ class Rover:
                 result = M.MAV_RESULT_ACCEPTED if self.set_mode(int(p[1])) else M.MAV_RESULT_FAILED
         elif command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             result = M.MAV_RESULT_ACCEPTED if self.set_mode(RTL) else M.MAV_RESULT_FAILED
+        elif command == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            if p[0] == 1.0:   # reboot the autopilot (0: nothing, 2: shutdown, 3: bootloader: refused)
+                self._ack(msg, command, M.MAV_RESULT_ACCEPTED)
+                self.reboot(wall)
+                return
+            result = M.MAV_RESULT_UNSUPPORTED
         elif command == M.MAV_CMD_DO_CHANGE_SPEED:
             if math.isfinite(p[1]) and 0 < p[1] <= self.params.get("CRUISE_SPEED").maximum:
                 self.speed_override = float(p[1])

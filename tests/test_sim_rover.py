@@ -406,6 +406,41 @@ def test_core_disarm_mid_leg_stops_and_rtl_returns_home():
     assert rover.belief == pytest.approx([0.0, 0.0], abs=1e-12)
 
 
+def test_core_reboot_restarts_the_boot_clock_disarmed_in_initial_mode_where_it_stood():
+    rover = Rover(PAPER, seed=5)
+    rec = Recorder()
+    rover.transports.append(rec)
+    truth = []
+    rover.truth_sinks.append(truth.append)
+    rover.start(0.0)
+    rover.set_mode(GUIDED)
+    rover.arm(True)
+    rover.handle(_gcs_msg("set_position_target_local_ned", 0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3580,
+                          0.1, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0.0)
+    rover.advance(3_000_000, 0.0)
+    rover.handle(_gcs_msg("set_position_target_local_ned", 0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3580,
+                          0.2, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0.0)
+    rover.advance(200_000, 0.0)   # mid-leg
+    before_ms, where = rover.time_ms, rover.belief.copy()
+    assert before_ms >= 3000 and rover.busy
+    rover.handle(_gcs_msg("command_long", 1, 1, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 0, 0, 0, 0, 0, 0, 0), 0.0)
+    assert rec.of("COMMAND_ACK")[-1].result == M.MAV_RESULT_UNSUPPORTED and rover.reboots == 0   # param1 0: nothing
+    rover.handle(_gcs_msg("command_long", 1, 1, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 1, 0, 0, 0, 0, 0, 0), 0.0)
+    ack = rec.of("COMMAND_ACK")[-1]
+    assert ack.command == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN and ack.result == M.MAV_RESULT_ACCEPTED
+    assert rover.reboots == 1 and not rover.armed and not rover.busy
+    assert rover.mode == int(rover.params["INITIAL_MODE"])
+    assert rover.time_ms == 0 and np.array_equal(rover.belief, where)
+    rover.advance(500_000, 0.0)
+    rover.service(0.6)
+    pos = rec.of("LOCAL_POSITION_NED")[-1]
+    assert pos.time_boot_ms <= 500 < before_ms                  # the clock went back
+    assert (pos.x, pos.y) == pytest.approx((where[0], where[1]), abs=1e-6)   # the same frame
+    assert json.loads(truth[-2])["event"] == "reboot"
+    assert rover.handle(_gcs_msg("set_position_target_local_ned", 0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3580,
+                                 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0.6) is None and not rover.busy   # disarmed
+
+
 def test_cli_sim_runs_and_answers(tmp_path):
     from robustloc.cli import main
 

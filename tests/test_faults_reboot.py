@@ -1,0 +1,195 @@
+"""A vehicle that reboots mid-mission: its boot clock (``time_boot_ms``) restarts, and an
+autopilot may come back with a new local origin, so its poses and bearings can no longer
+be tied to its track. The service takes it out of the mission: it never sets GUIDED or arms
+it again, refuses its bearings, reports it; the other vehicles go on. A stale burst of old
+telemetry (a re-delivery) must not look like one. In process over a real journal, then the
+real thing: the SITL rover rebooted by a GCS's MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN over Zenoh."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from conftest import wait_until
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.bridges.messages import Bearing
+from robustloc.service.config import ServiceConfig
+from robustloc.service.core import REBOOT_CONFIRM, ServiceCore
+from robustloc.service.daemon import Service
+from robustloc.service.journal import Journal
+from robustloc.sim.vehicle import GUIDED
+from test_faults_link import LinkRig
+from test_fuzz_service import FakeOutputs
+
+MANUAL = 0
+
+
+class Rovers:
+    """A ServiceCore for vehicles 1 and 2 driven by hand (heartbeat GUIDED armed, telemetry
+    at each target, a bearing of the source at (0, 1)), on a clock the test moves."""
+
+    def __init__(self, tmp_path, vehicles=(1, 2)) -> None:
+        self.config = ServiceConfig(vehicles=vehicles, journal=str(tmp_path / "j.db"), max_steps=0, candidates=36,
+                                    refine=False)
+        self.journal = Journal(self.config.journal)
+        self.out = FakeOutputs()
+        self.now = 100.0
+        self.core = ServiceCore(self.config, self.journal, self.out, clock=lambda: self.now)
+        self.mav = {v: mavlink2.MAVLink(None, v, 1) for v in vehicles}
+        self.t_ms = {v: 60_000 for v in vehicles}   # up for a minute, as vehicles are
+        self.pos = {v: (0.1 * v, 0.0) for v in vehicles}
+        for v in vehicles:
+            self.heartbeat(v)
+
+    def heartbeat(self, v: int, mode: int = GUIDED, armed: bool = True) -> None:
+        self.msg(v, self.mav[v].heartbeat_encode(10, 3, 1 | (128 if armed else 0), mode, 4))
+
+    def msg(self, v: int, m) -> None:
+        frame = bytes(m.pack(self.mav[v]))
+        self.core.handle_mavlink(v, mavlink2.MAVLink(None, v, 1).parse_buffer(frame)[0], self.now)
+
+    def position(self, v: int, t_ms: int | None = None) -> None:
+        x, y = self.pos[v]
+        self.msg(v, self.mav[v].local_position_ned_encode(self.t_ms[v] if t_ms is None else t_ms, x, y, 0, 0, 0, 0))
+
+    def step(self, v: int) -> None:
+        """Report the position, take a bearing there, let the core update, plan and send."""
+        self.t_ms[v] += 100
+        self.now += 0.05
+        self.position(v)
+        self.core.tick(self.now)
+        x, y = self.pos[v]
+        self.core.handle_bearing_payload(v, Bearing(vehicle=v, time=self.t_ms[v] / 1000, azimuth=math.atan2(1 - y, -x),
+                                                    frame="world", sigma=0.1).to_bytes(), self.now)
+        self.core.tick(self.now)
+        targets = [m for vv, m in self.out.sent if vv == v and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        self.pos[v] = (float(targets[-1].x), float(targets[-1].y))
+
+    def sent_to(self, v: int) -> list[str]:
+        return [m.get_type() for vv, m in self.out.sent if vv == v]
+
+
+def test_a_redelivered_burst_of_old_telemetry_is_counted_not_a_reboot(tmp_path):
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        for _ in range(30):
+            rig.step(1)
+        for k in range(10):   # the last 1-2 s of samples again, within a few ms of wall time
+            rig.now += 0.001
+            rig.position(1, rig.t_ms[1] - 2000 + 100 * k)
+        vs = rig.core.vehicles[1]
+        assert rig.core.counters["mavlink.telemetry_out_of_order"] == 10 and vs.link == "ready"
+        rig.step(1)                              # the live stream goes on, in order
+        assert vs.back_since is None
+        for _ in range(4):   # later single stale samples, each after fresh ones: never a run
+            rig.now += REBOOT_CONFIRM
+            rig.heartbeat(1)
+            rig.position(1, rig.t_ms[1] - 5000)
+            rig.step(1)
+        assert vs.link == "ready" and rig.core.counters.get("vehicle.rebooted", 0) == 0
+    finally:
+        rig.journal.close()
+
+
+def test_a_rebooted_vehicle_is_never_commanded_again_and_the_other_goes_on(tmp_path):
+    rig = Rovers(tmp_path)
+    try:
+        for _ in range(6):
+            rig.step(1)
+            rig.step(2)
+        n1 = len(rig.sent_to(1))
+        steps2 = rig.core.vehicles[2].steps
+        # vehicle 1 reboots: back in MANUAL, disarmed, its clock from 0, on and on
+        rig.heartbeat(1, MANUAL, armed=False)
+        t = 0
+        while True:
+            t += 250
+            rig.now += 0.25
+            rig.position(1, t)
+            rig.heartbeat(1, MANUAL, armed=False)
+            rig.heartbeat(2)
+            rig.core.tick(rig.now)
+            if rig.core.vehicles[1].link == "rebooted" or t > 10_000:
+                break
+        vs = rig.core.vehicles[1]
+        assert vs.link == "rebooted" and vs.phase == "out"
+        assert REBOOT_CONFIRM <= t / 1000 <= REBOOT_CONFIRM + 0.5
+        assert rig.sent_to(1)[n1:] == []        # no GUIDED, no arm, no target after the reboot
+        assert rig.core.counters["vehicle.rebooted"] == 1
+        assert any("rebooted" in r["reason"] for r in rig.core.rejections)
+        health = rig.core.health(worker_alive=True)
+        assert health["status"] == "degraded" and health["vehicles_rebooted"] == [1]
+        # its bearings are refused with a reason, nothing about it changes any more
+        before = (len(rig.core.est.bearings), rig.journal.count())
+        n_rejected = rig.core.counters["rejected.bearing"]
+        rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=t / 1000, azimuth=0.3, frame="world",
+                                                   sigma=0.1).to_bytes(), rig.now)
+        rig.core.flush(rig.now)
+        for _ in range(5):
+            rig.now += 5.0   # also past the heartbeat timeout: "rebooted" never turns into "lost" -> re-armed
+            rig.core.tick(rig.now)
+            rig.heartbeat(1, MANUAL, armed=False)
+            rig.heartbeat(2)
+        assert rig.core.counters["rejected.bearing"] == n_rejected + 1
+        assert (len(rig.core.est.bearings), rig.journal.count()) == before
+        assert vs.link == "rebooted" and rig.sent_to(1)[n1:] == []
+        # vehicle 2 goes on
+        for _ in range(3):
+            rig.step(2)
+        assert rig.core.vehicles[2].steps == steps2 + 3 and rig.core.mission == "running"
+    finally:
+        rig.journal.close()
+
+
+def test_a_vehicle_back_in_guided_after_a_failsafe_is_configured_once_its_clock_goes_on(tmp_path):
+    """Leaving GUIDED is not a reboot: one telemetry sample in order, and it is set to GUIDED
+    and armed again as before."""
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        for _ in range(3):
+            rig.step(1)
+        n = len(rig.sent_to(1))
+        rig.heartbeat(1, 4, armed=True)   # HOLD (a GCS failsafe)
+        assert rig.sent_to(1)[n:] == []    # nothing until its clock is seen going on
+        rig.now += 0.1
+        rig.t_ms[1] += 100
+        rig.position(1)
+        assert rig.sent_to(1)[n:] == ["COMMAND_LONG"]   # DO_SET_MODE GUIDED
+        assert rig.out.sent[-1][1].command == mavlink2.MAV_CMD_DO_SET_MODE
+    finally:
+        rig.journal.close()
+
+
+def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_path):
+    rig = LinkRig(tmp_path, steps=30)
+    gcs = None
+    try:
+        with Service(rig.config, session=rig.a) as svc:
+            rig.sitl.start()
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30)
+            gcs = MavlinkLink(rig.a, 1, side="gcs", source_system=255, source_component=190)
+            gcs.send(gcs.mav.command_long_encode(1, 1, mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0,
+                                                 1, 0, 0, 0, 0, 0, 0))
+            assert wait_until(lambda: rig.sitl.rover.reboots == 1, 5)
+            t_reboot = time.monotonic()
+            assert wait_until(lambda: svc.core.vehicles[1].link == "rebooted", REBOOT_CONFIRM + 5)
+            assert time.monotonic() - t_reboot >= REBOOT_CONFIRM - 0.1
+            n_targets = len(rig.targets)
+            time.sleep(1.5)   # the scenario: heartbeats keep coming, the service stays away
+            state = rig.sitl.state()
+            assert not state.armed and state.mode != GUIDED      # never set GUIDED or armed again
+            assert len(rig.targets) == n_targets
+            assert svc.core.mission == "stopped"                 # its only vehicle left
+            assert svc.core.health(worker_alive=True)["vehicles_rebooted"] == [1]
+            counters = dict(svc.core.counters)
+    finally:
+        if gcs is not None:
+            gcs.close()
+        rig.close()
+    assert counters["vehicle.rebooted"] == 1
+    with Journal(tmp_path / "journal.db") as j:
+        missions = [e.payload for e in j.events(("mission",))]
+    assert missions[-1] == {"state": "stopped", "reason": "every vehicle rebooted"}
