@@ -573,7 +573,7 @@ class ServiceCore:
                     self.counters["vehicle.heartbeat_back"] += 1
                 # after a lost link, or a restart of ours with its telemetry restored from the
                 # journal, the vehicle may have rebooted meanwhile: see its clock go on first
-                vs.clock_checked = not vs.telemetry
+                vs.clock_checked = not (vs.telemetry or vs.pose_times)
                 vs.link = "configuring"
             if vs.link == "configuring":
                 self._configure(vs, now)
@@ -582,7 +582,7 @@ class ServiceCore:
                 vs.link = "configuring"
                 # a failsafe, a pilot, or a reboot: set GUIDED and arm again only once a
                 # telemetry sample shows the vehicle's clock went on (after a reboot it does not)
-                vs.clock_checked = not vs.telemetry
+                vs.clock_checked = not (vs.telemetry or vs.pose_times)
                 self._configure(vs, now)
         elif mtype == "LOCAL_POSITION_NED":
             if vs.link == "rebooted":
@@ -595,7 +595,8 @@ class ServiceCore:
             if max(abs(x), abs(y)) > MAX_COORDINATE:
                 self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED ({x:.3g}, {y:.3g}) m implausible")
                 return
-            if vs.telemetry and t < vs.telemetry_time:
+            # behind the newest sample (or, just after a restart of ours, the newest journaled pose)
+            if t < (vs.telemetry_time if vs.telemetry else vs.pose_times[-1] if vs.pose_times else -math.inf):
                 self.counters["mavlink.telemetry_out_of_order"] += 1
                 self._clock_back(vs, t, now)
                 return
@@ -656,11 +657,12 @@ class ServiceCore:
         which a heartbeat after the reboot would otherwise start), its bearings refused,
         reported (``link`` rebooted, ``vehicle.rebooted``, health degraded). The mission goes
         on with the others; with none left it stops."""
-        log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, vs.telemetry_time)
+        newest = vs.telemetry_time if vs.telemetry else vs.pose_times[-1]
+        log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, newest)
         self.counters["vehicle.rebooted"] += 1
         vs.link, vs.phase, vs.target, vs.arrival_time = "rebooted", "out", None, None
         vs.held = []
-        self.reject("vehicle", f"vehicle {vs.vehicle} rebooted (its clock went back from {vs.telemetry_time:.1f} s "
+        self.reject("vehicle", f"vehicle {vs.vehicle} rebooted (its clock went back from {newest:.1f} s "
                                f"to {t:.1f} s): out of the mission, no longer commanded")
         if self.mission in ("running", "paused"):
             if all(o.phase == "out" for o in self.vehicles.values()):

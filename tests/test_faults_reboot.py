@@ -193,3 +193,29 @@ def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_p
     with Journal(tmp_path / "journal.db") as j:
         missions = [e.payload for e in j.events(("mission",))]
     assert missions[-1] == {"state": "stopped", "reason": "every vehicle rebooted"}
+
+
+def test_a_vehicle_that_rebooted_while_the_service_was_down_is_not_armed_on_restart(tmp_path):
+    rig = Rovers(tmp_path, vehicles=(1,))
+    for _ in range(5):
+        rig.step(1)
+    rig.journal.close()
+    journal = Journal(rig.config.journal)
+    try:
+        out = FakeOutputs()
+        now = [rig.now + 30.0]
+        core = ServiceCore(rig.config, journal, out, clock=lambda: now[0])
+        mav = mavlink2.MAVLink(None, 1, 1)
+
+        def feed(m) -> None:
+            core.handle_mavlink(1, mavlink2.MAVLink(None, 1, 1).parse_buffer(bytes(m.pack(mav)))[0], now[0])
+
+        for k in range(12):   # back after its reboot: MANUAL, disarmed, its clock from 0
+            feed(mav.heartbeat_encode(10, 3, 1, MANUAL, 4))
+            feed(mav.local_position_ned_encode(100 * k, *rig.pos[1], 0, 0, 0, 0))
+            core.tick(now[0])
+            now[0] += 0.25
+        assert core.vehicles[1].link == "rebooted"
+        assert out.sent == []          # never set to GUIDED or armed
+    finally:
+        journal.close()
