@@ -162,6 +162,7 @@ class VehicleState:
     back_since: float | None = None  # wall of the first of the samples on a restarted clock
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
+    suspect: list = field(default_factory=list)   # Bearings that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # (time, azimuth) -> time, duplicate check
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
@@ -415,6 +416,16 @@ class ServiceCore:
             self.reject("bearing", f"timestamp {b.time:.3f} s predates vehicle {b.vehicle}'s first position "
                                    f"({vs.pose_times[0]:.3f} s)")
             return
+        if vs.back_since is not None:
+            # the telemetry is behind its newest sample: the clock may have restarted, and
+            # then this bearing's time means nothing on the track; decided when it resolves
+            if len(vs.suspect) >= MAX_EARLY:
+                self.reject("bearing", f"vehicle {b.vehicle}'s telemetry is behind its newest sample "
+                                       f"({MAX_EARLY} bearings waiting)")
+                return
+            vs.suspect.append(b)
+            self.counters["bearing.suspect"] += 1
+            return
         if b.time > vs.telemetry_time + 1e-9:
             vs.held.append((now, b))
             self.counters["bearing.held"] += 1
@@ -606,6 +617,10 @@ class ServiceCore:
                 return
             vs.back_since, vs.back_count = None, 0
             vs.telemetry.append((t, x, y))
+            if vs.suspect:   # the clock went on after all: check them as they came
+                suspect, vs.suspect = vs.suspect, []
+                for b in suspect:
+                    self._check_bearing(vs, b, now)
             if not vs.clock_checked:
                 vs.clock_checked = True
                 if vs.link == "configuring":
@@ -661,7 +676,9 @@ class ServiceCore:
         log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, newest)
         self.counters["vehicle.rebooted"] += 1
         vs.link, vs.phase, vs.target, vs.arrival_time = "rebooted", "out", None, None
-        vs.held = []
+        for b in [h for _w, h in vs.held] + vs.suspect:
+            self.reject("bearing", f"vehicle {vs.vehicle} rebooted: bearing at {b.time:.3f} s not used", publish=False)
+        vs.held, vs.suspect = [], []
         self.reject("vehicle", f"vehicle {vs.vehicle} rebooted (its clock went back from {newest:.1f} s "
                                f"to {t:.1f} s): out of the mission, no longer commanded")
         if self.mission in ("running", "paused"):

@@ -82,8 +82,13 @@ def test_a_redelivered_burst_of_old_telemetry_is_counted_not_a_reboot(tmp_path):
             rig.position(1, rig.t_ms[1] - 2000 + 100 * k)
         vs = rig.core.vehicles[1]
         assert rig.core.counters["mavlink.telemetry_out_of_order"] == 10 and vs.link == "ready"
+        rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=rig.t_ms[1] / 1000, azimuth=0.4, frame="world",
+                                                   sigma=0.1).to_bytes(), rig.now)   # waits: telemetry behind
+        assert len(vs.suspect) == 1
+        n_bearings = len(rig.core.est.bearings)
         rig.step(1)                              # the live stream goes on, in order
-        assert vs.back_since is None
+        assert vs.back_since is None and vs.suspect == []
+        assert len(rig.core.est.bearings) == n_bearings + 2   # the waiting one, then the step's
         for _ in range(4):   # later single stale samples, each after fresh ones: never a run
             rig.now += REBOOT_CONFIRM
             rig.heartbeat(1)
@@ -102,6 +107,11 @@ def test_a_rebooted_vehicle_is_never_commanded_again_and_the_other_goes_on(tmp_p
             rig.step(2)
         n1 = len(rig.sent_to(1))
         steps2 = rig.core.vehicles[2].steps
+
+        def mine() -> int:
+            return int((rig.core.est.bearings.array[:, 0] == 1).sum())
+
+        mine_before = mine()
         # vehicle 1 reboots: back in MANUAL, disarmed, its clock from 0, on and on
         rig.heartbeat(1, MANUAL, armed=False)
         t = 0
@@ -109,6 +119,9 @@ def test_a_rebooted_vehicle_is_never_commanded_again_and_the_other_goes_on(tmp_p
             t += 250
             rig.now += 0.25
             rig.position(1, t)
+            if t == 500:   # a bearing on the new clock while it is not yet known to be one
+                rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=0.5, azimuth=0.2, frame="world",
+                                                           sigma=0.1).to_bytes(), rig.now)
             rig.heartbeat(1, MANUAL, armed=False)
             rig.heartbeat(2)
             rig.core.tick(rig.now)
@@ -119,7 +132,12 @@ def test_a_rebooted_vehicle_is_never_commanded_again_and_the_other_goes_on(tmp_p
         assert REBOOT_CONFIRM <= t / 1000 <= REBOOT_CONFIRM + 0.5
         assert rig.sent_to(1)[n1:] == []        # no GUIDED, no arm, no target after the reboot
         assert rig.core.counters["vehicle.rebooted"] == 1
-        assert any("rebooted" in r["reason"] for r in rig.core.rejections)
+        assert any("rebooted (its clock went back" in r["reason"] for r in rig.core.rejections)
+        # the bearing that came meanwhile is refused with a reason (here: a minute older than
+        # the last one; a smaller step back waits as suspect, see the SITL test), not used
+        assert any("out of order by 60" in r["reason"] or "rebooted: bearing at 0.500 s" in r["reason"]
+                   for r in rig.core.rejections)
+        assert mine() == mine_before
         health = rig.core.health(worker_alive=True)
         assert health["status"] == "degraded" and health["vehicles_rebooted"] == [1]
         # its bearings are refused with a reason, nothing about it changes any more
@@ -164,7 +182,9 @@ def test_a_vehicle_back_in_guided_after_a_failsafe_is_configured_once_its_clock_
 
 
 def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_path):
-    rig = LinkRig(tmp_path, steps=30)
+    rig = LinkRig(tmp_path, steps=30, sitl_params=(("SIM_BRG_RATE", 5.0),))   # it also takes bearings at rest
+    readings: list[tuple[int, int]] = []   # (seq, reboots so far), in the rover's own thread
+    rig.sitl.add_bearing_sink(lambda r: readings.append((r.seq, rig.sitl.rover.reboots)))
     gcs = None
     try:
         with Service(rig.config, session=rig.a) as svc:
@@ -190,9 +210,14 @@ def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_p
             gcs.close()
         rig.close()
     assert counters["vehicle.rebooted"] == 1
+    assert counters["rejected.bearing"] >= 1        # those it took after the reboot, each with a reason
+    assert counters["bearing.suspect"] >= 1        # taken on the new clock before it was known to be one
     with Journal(tmp_path / "journal.db") as j:
         missions = [e.payload for e in j.events(("mission",))]
+        journaled = {e.payload["seq"] for e in j.events(("bearing",))}
     assert missions[-1] == {"state": "stopped", "reason": "every vehicle rebooted"}
+    after = {seq for seq, n in readings if n == 1}
+    assert after and not journaled & after     # no bearing taken after the reboot was used
 
 
 def test_a_vehicle_that_rebooted_while_the_service_was_down_is_not_armed_on_restart(tmp_path):
