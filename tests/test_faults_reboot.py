@@ -119,9 +119,11 @@ def test_a_rebooted_vehicle_is_never_commanded_again_and_the_other_goes_on(tmp_p
             t += 250
             rig.now += 0.25
             rig.position(1, t)
-            if t == 500:   # a bearing on the new clock while it is not yet known to be one
-                rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=0.5, azimuth=0.2, frame="world",
-                                                           sigma=0.1).to_bytes(), rig.now)
+            if t == 500:   # a bearing on the new clock while it is not yet known to be one, and a
+                # late one of the old clock (within the reorder window): that one waits as suspect
+                for bt in (0.5, rig.t_ms[1] / 1000 - 0.5):
+                    rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=bt, azimuth=0.2, frame="world",
+                                                               sigma=0.1).to_bytes(), rig.now)
             rig.heartbeat(1, MANUAL, armed=False)
             rig.heartbeat(2)
             rig.core.tick(rig.now)
@@ -133,10 +135,12 @@ def test_a_rebooted_vehicle_is_never_commanded_again_and_the_other_goes_on(tmp_p
         assert rig.sent_to(1)[n1:] == []        # no GUIDED, no arm, no target after the reboot
         assert rig.core.counters["vehicle.rebooted"] == 1
         assert any("rebooted (its clock went back" in r["reason"] for r in rig.core.rejections)
-        # the bearing that came meanwhile is refused with a reason (here: a minute older than
-        # the last one; a smaller step back waits as suspect, see the SITL test), not used
-        assert any("out of order by 60" in r["reason"] or "rebooted: bearing at 0.500 s" in r["reason"]
-                   for r in rig.core.rejections)
+        # the bearings that came meanwhile are refused with a reason: the new clock's as a
+        # minute out of order, the late one once the reboot is known; neither is used
+        reasons = [r["reason"] for r in rig.core.rejections]
+        assert any("out of order by 60" in r for r in reasons)
+        assert rig.core.counters["bearing.suspect"] == 1
+        assert any(f"rebooted: bearing at {rig.t_ms[1] / 1000 - 0.5:.3f} s not used" in r for r in reasons)
         assert mine() == mine_before
         health = rig.core.health(worker_alive=True)
         assert health["status"] == "degraded" and health["vehicles_rebooted"] == [1]
@@ -182,7 +186,10 @@ def test_a_vehicle_back_in_guided_after_a_failsafe_is_configured_once_its_clock_
 
 
 def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_path):
-    rig = LinkRig(tmp_path, steps=30, sitl_params=(("SIM_BRG_RATE", 5.0),))   # it also takes bearings at rest
+    # bearings at rest too (5 Hz); 1 s of simulated time a step, so that its clock is well past
+    # the reorder window when it reboots (a vehicle that has been up a while): a bearing on the
+    # new clock that overtakes the first telemetry sample is then refused as out of order
+    rig = LinkRig(tmp_path, steps=30, sitl_params=(("SIM_BRG_RATE", 5.0), ("CRUISE_SPEED", 0.01)))
     readings: list[tuple[int, int]] = []   # (seq, reboots so far), in the rover's own thread
     rig.sitl.add_bearing_sink(lambda r: readings.append((r.seq, rig.sitl.rover.reboots)))
     gcs = None
@@ -190,6 +197,7 @@ def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_p
         with Service(rig.config, session=rig.a) as svc:
             rig.sitl.start()
             assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30)
+            assert rig.sitl.rover.time_ms >= 2500
             gcs = MavlinkLink(rig.a, 1, side="gcs", source_system=255, source_component=190)
             gcs.send(gcs.mav.command_long_encode(1, 1, mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0,
                                                  1, 0, 0, 0, 0, 0, 0))
@@ -211,7 +219,6 @@ def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_p
         rig.close()
     assert counters["vehicle.rebooted"] == 1
     assert counters["rejected.bearing"] >= 1        # those it took after the reboot, each with a reason
-    assert counters["bearing.suspect"] >= 1        # taken on the new clock before it was known to be one
     with Journal(tmp_path / "journal.db") as j:
         missions = [e.payload for e in j.events(("mission",))]
         journaled = {e.payload["seq"] for e in j.events(("bearing",))}
