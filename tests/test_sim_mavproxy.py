@@ -57,7 +57,7 @@ def test_mavproxy_loads_params_changes_mode_and_arms(tmp_path):
     n_params = len(default_params(PRESETS["paper-2016"], 1))
     tlog = tmp_path / "mav.tlog"
     env = dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(tmp_path))
-    with SitlVehicle(PRESETS["paper-2016"], SitlConfig(seed=2, udp=(f"udpout:127.0.0.1:{port}",))):
+    with SitlVehicle(PRESETS["paper-2016"], SitlConfig(seed=2, udp=(f"udpout:127.0.0.1:{port}",))) as sitl:
         proc = subprocess.Popen(
             [sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{port}", f"--logfile={tlog}",
              f"--state-basedir={tmp_path}", "--default-modules=param,mode,arm,cmdlong,log,misc,ftp"],
@@ -79,6 +79,12 @@ def test_mavproxy_loads_params_changes_mode_and_arms(tmp_path):
             deadline = time.monotonic() + 10
             while not (tlog.exists() and tlog_heartbeats(tlog)) and time.monotonic() < deadline:
                 time.sleep(0.1)  # poll with a deadline
+            # MAVProxy's reboot (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN): the rover comes back disarmed
+            proc.stdin.write("reboot\n")
+            proc.stdin.flush()
+            assert out.wait_for("Rebooting", 10), "\n".join(out.lines[-30:])
+            state = sitl.state()
+            assert sitl.rover.reboots == 1 and not state.armed and state.mode != GUIDED
         finally:
             proc.stdin.close()  # EOF: MAVProxy stops
             try:
