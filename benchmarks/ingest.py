@@ -149,7 +149,7 @@ def main() -> None:
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline and not all(vs.registered for vs in svc.core.vehicles.values()):
                 time.sleep(0.01)
-            writer = svc.journal._proc.pid   # the journal's writer process is the service's too
+            writer = svc.journal.writer_pid   # the journal's writer process is the service's too
             rss0, wrss0 = settled_rss_mb(), rss_mb(writer)
             t0 = time.perf_counter()
             child.stdin.write("go\n")

@@ -187,6 +187,12 @@ class VehicleState:
     def telemetry_time(self) -> float:
         return self.telemetry[-1][0] if self.telemetry else -math.inf
 
+    @property
+    def newest_time(self) -> float:
+        """Vehicle clock s of the newest sample known: live telemetry, else (just after a
+        restart of ours) the newest journaled pose."""
+        return self.telemetry_time if self.telemetry else self.pose_times[-1] if self.pose_times else -math.inf
+
     def belief_at(self, t: float) -> tuple[float, float] | None:
         """Believed (x, y) at vehicle time t: the newest telemetry sample at or before t
         (scanned from the newest end: bearings are nearly always recent, so O(1))."""
@@ -403,7 +409,7 @@ class ServiceCore:
             self.counters["bearing.already_held"] += 1
             return
         # until live telemetry arrives (just after a restart) the newest journaled pose is the reference
-        ref = vs.telemetry_time if vs.telemetry else vs.pose_times[-1]
+        ref = vs.newest_time
         if b.time > ref + FUTURE_TOLERANCE:
             self.reject("bearing", f"timestamp {b.time:.3f} s is {b.time - ref:.1f} s ahead of "
                                    f"vehicle {b.vehicle}'s telemetry")
@@ -606,8 +612,7 @@ class ServiceCore:
             if max(abs(x), abs(y)) > MAX_COORDINATE:
                 self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED ({x:.3g}, {y:.3g}) m implausible")
                 return
-            # behind the newest sample (or, just after a restart of ours, the newest journaled pose)
-            if t < (vs.telemetry_time if vs.telemetry else vs.pose_times[-1] if vs.pose_times else -math.inf):
+            if t < vs.newest_time:
                 self.counters["mavlink.telemetry_out_of_order"] += 1
                 self._clock_back(vs, t, now)
                 return
@@ -672,7 +677,7 @@ class ServiceCore:
         which a heartbeat after the reboot would otherwise start), its bearings refused,
         reported (``link`` rebooted, ``vehicle.rebooted``, health degraded). The mission goes
         on with the others; with none left it stops."""
-        newest = vs.telemetry_time if vs.telemetry else vs.pose_times[-1]
+        newest = vs.newest_time
         log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, newest)
         self.counters["vehicle.rebooted"] += 1
         vs.link, vs.phase, vs.target, vs.arrival_time = "rebooted", "out", None, None

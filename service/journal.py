@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from robustloc.errors import ConfigError, RobustlocError
-from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHEMA
+from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHEMA, frame, write_all
 
 __all__ = ["KINDS", "SCHEMA", "INSERT", "ONE_STATEMENT", "Journal", "JournalError", "JournalEvent", "Durable",
            "open_existing"]
@@ -154,17 +154,15 @@ class Journal:
 
     # -- the writer process -----------------------------------------------------------
     def _request(self, message: tuple, durable: Durable) -> Durable:
-        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        data = frame(message)
         with self._send_lock:
             if self._broken is not None:
                 raise JournalError(self._broken)
             if self._steer and message[0] == "write":
                 self._keep_writer_off_this_cpu()
             self._pending.append(durable)
-            view = memoryview(HEADER.pack(len(data)) + data)
             try:
-                while view:
-                    view = view[os.write(self._wfd, view):]
+                write_all(self._wfd, data)
             except OSError as exc:   # the writer is gone: whoever reads next sees its EOF
                 self._pending.pop()
                 self._broken = self._broken or f"journal writer for {self.path} is gone ({exc})"
@@ -196,7 +194,7 @@ class Journal:
                 if not self._pending:   # only once the writer is gone
                     self._resolve(target, ("err", self._broken or f"journal writer for {self.path}: reply lost"))
                     break
-                if deadline is not None and not self._reply_buffered():
+                if deadline is not None and not self._buffered_end():
                     left = deadline - time.monotonic()
                     if not select.select([self._rfd], [], [], max(left, 0.0))[0]:
                         return False
@@ -214,12 +212,10 @@ class Journal:
         """The next reply (one ``os.read`` when it is already in), None at EOF."""
         buf = self._rbuf
         while True:
-            if len(buf) >= HEADER.size:
-                end = HEADER.size + HEADER.unpack_from(buf)[0]
-                if len(buf) >= end:
-                    reply = pickle.loads(buf[HEADER.size:end])
-                    del buf[:end]
-                    return reply
+            if end := self._buffered_end():
+                reply = pickle.loads(buf[HEADER.size:end])
+                del buf[:end]
+                return reply
             try:
                 chunk = os.read(self._rfd, 1 << 16)
             except OSError:
@@ -228,8 +224,12 @@ class Journal:
                 return None
             buf += chunk
 
-    def _reply_buffered(self) -> bool:
-        return len(self._rbuf) >= HEADER.size and len(self._rbuf) >= HEADER.size + HEADER.unpack_from(self._rbuf)[0]
+    def _buffered_end(self) -> int:
+        """The end of the first whole reply in the read buffer, or 0 if there is none yet."""
+        if len(self._rbuf) < HEADER.size:
+            return 0
+        end = HEADER.size + HEADER.unpack_from(self._rbuf)[0]
+        return end if len(self._rbuf) >= end else 0
 
     def _fail(self, why: str) -> None:
         """The writer can take no more requests: every one still pending fails with ``why``."""
@@ -249,11 +249,11 @@ class Journal:
                     self._deferred = d._deferred + self._deferred
             return
         value, t_done = reply[1], reply[2]
-        if d._op == "write":
-            rows = d._deferred + (d._rows or [])
-            self.appended += len(rows)
+        if d._op == "write":   # value: the seq of the transaction's last row (None if it had none)
+            n = len(d._rows or [])
+            self.appended += len(d._deferred) + n
             self.last_write_ms = 1e3 * (t_done - d._submitted)
-            value = list(range(value - len(rows) + 1, value + 1))[len(d._deferred):] if rows else []
+            value = list(range(value - n + 1, value + 1)) if n else []
         d._value = value
 
     # -- writing -------------------------------------------------------------------------
@@ -325,8 +325,8 @@ class Journal:
 
     def close(self) -> None:
         """Write what is deferred, checkpoint and close; the writer process exits
-        (idempotent; a failed write of the deferred rows is logged by the caller's next
-        replay, not raised here)."""
+        (idempotent). A failed write of the deferred rows is not raised: they are plans,
+        which the next start recomputes (``restore.replanned``)."""
         if self._broken is None:
             try:
                 self.flush_deferred()
@@ -338,6 +338,11 @@ class Journal:
                 pass
             self._fail(f"journal {self.path} is closed")
         self._stop_process()
+
+    @property
+    def writer_pid(self) -> int:
+        """The writer process's pid (its memory is the service's too: ``benchmarks/ingest.py``)."""
+        return self._proc.pid
 
     def _stop_process(self) -> None:
         for f in (self._proc.stdin, self._proc.stdout):

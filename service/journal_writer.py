@@ -88,11 +88,20 @@ def _read_exactly(fd: int, n: int) -> bytes | None:
     return b"".join(parts)
 
 
-def _reply(fd: int, message: tuple) -> None:
+def frame(message: tuple) -> bytes:
+    """One message on the wire (both directions): u32 length, pickle."""
     data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
-    view = memoryview(HEADER.pack(len(data)) + data)
+    return HEADER.pack(len(data)) + data
+
+
+def write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
     while view:
         view = view[os.write(fd, view):]
+
+
+def _reply(fd: int, message: tuple) -> None:
+    write_all(fd, frame(message))
 
 
 def serve(path: str, rfd: int = 0, wfd: int = 1) -> None:

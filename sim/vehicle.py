@@ -306,9 +306,8 @@ class Rover:
         self.gcs_last_seen: float | None = None  # wall s
         self.failsafe_triggered = False
         # streams: message name -> interval us (0 = off); last emission (sim us, wall s)
-        self.intervals: dict[str, int] = {"HEARTBEAT": 1_000_000}
-        for pname in _STREAM_PARAMS:
-            self._apply_stream_param(pname)
+        self.intervals: dict[str, int] = {}
+        self._reset_streams()
         self._last_emit: dict[str, tuple[int, float]] = {}
         self._last_stationary_bearing: tuple[int, float] | None = None
         self._pending_text: list[tuple[int, str]] = []
@@ -366,7 +365,6 @@ class Rover:
         self.text(M.MAV_SEVERITY_INFO, "Rebooting")
         self._stop(report=False)
         self.armed = False
-        self.velocity = np.zeros(2)
         self.speed_override = None
         self.failsafe_triggered = False
         self.gcs_last_seen = None
@@ -374,9 +372,7 @@ class Rover:
         self.reboots += 1
         mode = int(self.params["INITIAL_MODE"])
         self.mode = mode if mode in MODES else MANUAL
-        self.intervals = {"HEARTBEAT": 1_000_000}
-        for pname in _STREAM_PARAMS:
-            self._apply_stream_param(pname)
+        self._reset_streams()
         self._last_emit = {}
         self._last_stationary_bearing = None
         self._truth("reboot")
@@ -510,6 +506,12 @@ class Rover:
     def _send_position(self) -> None:
         self._send(self._build("LOCAL_POSITION_NED"))
         self._send(self._build("ATTITUDE"))
+
+    def _reset_streams(self) -> None:
+        """Message intervals as at boot: HEARTBEAT 1 Hz, the rest from the SR0_ parameters."""
+        self.intervals = {"HEARTBEAT": 1_000_000}
+        for pname in _STREAM_PARAMS:
+            self._apply_stream_param(pname)
 
     def _apply_stream_param(self, pname: str) -> None:
         rate = self.params[pname]
