@@ -134,6 +134,65 @@ class MotionNoise:
         return float(r), float(a)
 
 
+BEARING_NOISE_KINDS = ("uniform", "gaussian", "student-t")
+
+
+@dataclass(frozen=True)
+class BearingNoise:
+    """Error model of one bearing reading, rad (the sensor's half of the mission model).
+
+    ``kind``: "uniform" (the paper's bounded error, bound = std sqrt(3)), "gaussian", or
+    "student-t" with ``dof`` > 2 degrees of freedom scaled to the same ``std``
+    (scale = std sqrt((dof - 2) / dof)); ``outlier_rate``: fraction of readings replaced
+    by an error uniform on the circle (a gross outlier: reflection, wrong target).
+
+    :meth:`sample` makes the same number of draws for every reading of one model (one,
+    plus two when ``outlier_rate`` > 0), so a seeded stream stays aligned whatever
+    the values drawn.
+    """
+
+    kind: str = "uniform"
+    std: float = uniform_std(math.radians(10.0))
+    dof: float = 3.0
+    outlier_rate: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in BEARING_NOISE_KINDS:
+            raise InputError(f"bearing noise kind must be one of {', '.join(BEARING_NOISE_KINDS)}, got {self.kind!r}")
+        for name, lo, hi in (("std", 0.0, math.pi), ("outlier_rate", 0.0, 1.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v < hi):
+                raise InputError(f"BearingNoise.{name} must be a number in [{lo}, {hi}), got {v!r}")
+        if isinstance(self.dof, bool) or not isinstance(self.dof, (int, float)) or not (
+                math.isfinite(self.dof) and self.dof > 2.0):
+            raise InputError(f"BearingNoise.dof must be a finite number > 2 (finite variance), got {self.dof!r}")
+
+    @classmethod
+    def uniform(cls, bound: float) -> "BearingNoise":
+        """The paper's error: uniform on [-bound, +bound] rad."""
+        return cls("uniform", uniform_std(bound))
+
+    @property
+    def bound(self) -> float:
+        """Half-width of the uniform error, rad (std sqrt(3); the other kinds: the same)."""
+        return self.std * SQRT3
+
+    def sample(self, rng: np.random.Generator) -> float:
+        """One error draw, rad (not wrapped)."""
+        if self.kind == "uniform":
+            b = self.bound
+            e = float(rng.uniform(-b, b))
+        elif self.kind == "gaussian":
+            e = float(rng.normal(0.0, self.std))
+        else:
+            e = float(self.std * math.sqrt((self.dof - 2.0) / self.dof) * rng.standard_t(self.dof))
+        if self.outlier_rate > 0.0:
+            coin, wrong = float(rng.random()), float(rng.uniform(-math.pi, math.pi))
+            if coin < self.outlier_rate:
+                return wrong
+        return e
+
+
 def check_point(value, name: str) -> np.ndarray:
     """Return ``value`` as a finite float array of shape (2,), or raise InputError."""
     try:

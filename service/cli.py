@@ -19,12 +19,12 @@ log = logging.getLogger(__name__)
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--criterion", help="design criterion, e.g. posterior-d, uncertainty-d, identification-d")
+    p.add_argument("--criterion", help="decision rule, as compare --strategies: e.g. posterior-d, lookahead-d, "
+                                       "uncertainty-d, identification-d, straight")
     p.add_argument("--candidates", type=int, help="candidate headings per plan (default 360)")
     p.add_argument("--estimator", choices=("graph", "implicit"), help="estimator (default graph)")
     p.add_argument("--max-steps", type=int, dest="max_steps", help="steps per vehicle (0 = unlimited)")
     p.add_argument("--no-guard", action="store_const", const=False, dest="guard", help="turn the trap guard off")
-    p.add_argument("--horizon", type=int, help="posterior criteria: steps scored ahead (1 = greedy, 20 = look-ahead)")
 
 
 def register(sub: Any) -> None:
@@ -75,7 +75,7 @@ def run_serve(args: argparse.Namespace) -> int:
     from robustloc.service.daemon import Service
 
     over = _overrides(args, ("journal", "vehicles", "prefix", "scenario", "signing_key", "criterion",
-                             "candidates", "estimator", "max_steps", "guard", "horizon", "lag"))
+                             "candidates", "estimator", "max_steps", "guard", "lag"))
     if args.zenoh_listen:
         over["zenoh_listen"] = tuple(args.zenoh_listen)
     if args.zenoh_connect:
@@ -147,7 +147,6 @@ def run_demo(args: argparse.Namespace) -> int:
                        scenario=args.scenario, criterion=args.criterion or "posterior-d",
                        candidates=args.candidates or 360, estimator=args.estimator or "graph",
                        guard=True if args.guard is None else args.guard, quiet=args.quiet,
-                       horizon=args.horizon or 1,
                        timeout=args.timeout)
     result = run_demo_mission(opts)
     print(result.table())

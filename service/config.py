@@ -14,8 +14,9 @@ Every key has a default; the README lists them all. A TOML file (read with
 Unknown keys are warned about (and listed in :attr:`ServiceConfig.warnings`), wrong
 types and out-of-range values raise :class:`robustloc.errors.ConfigError` with one
 clear line. Three keys can change at run time through the ``service/config``
-queryable: ``criterion``, ``candidates``, ``step`` (plus ``refine``, ``guard``,
-``max_steps``, ``covariance_budget``), see :data:`RUNTIME_KEYS`.
+queryable: ``criterion`` (a decision rule name of :mod:`robustloc.graphs.policy`, which
+fixes the horizon), ``candidates``, ``step`` (plus ``refine``, ``guard``, ``max_steps``,
+``covariance_budget``), see :data:`RUNTIME_KEYS`.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from robustloc.errors import ConfigError, InputError
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("graph", "implicit")
-RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "horizon", "max_steps", "covariance_budget")
+RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file")
 # what the graph is built with: journaled at start, so a replay rebuilds the same graph
 ESTIMATOR_KEYS = ("estimator", "lag", "scenario")
@@ -45,11 +46,10 @@ class ServiceConfig:
     prefix: str = "robustloc"               # Zenoh key prefix
     vehicles: tuple[int, ...] = (1,)        # MAVLink system ids of the vehicles to drive
     scenario: str = "paper-2016"            # noise model and step defaults (never the truth)
-    criterion: str = "posterior-d"          # <family>-<name>, see graphs.criteria
+    criterion: str = "posterior-d"          # decision rule name, see graphs.policy (e.g. lookahead-d)
     candidates: int = 360                   # candidate headings per plan
     refine: bool = True                     # local refinement around the best candidate
-    guard: bool = True                      # TrapGuard on uncertainty/posterior criteria
-    horizon: int = 1                        # posterior criteria: steps scored ahead (20 = look-ahead)
+    guard: bool = True                      # TrapGuard on uncertainty/posterior/lookahead rules
     step: float = 0.0                       # m per step; 0 = the scenario's step
     estimator: str = "graph"                # "graph" (iSAM2) or "implicit" (pseudo-linear)
     lag: int = 5                            # fixed-lag window of the graph, updates (graphs default: 10)
@@ -137,7 +137,7 @@ def _coerce(name: str, value: Any) -> Any:
 
 
 def _validate(c: ServiceConfig) -> None:
-    from robustloc.graphs.criteria import parse_criterion
+    from robustloc.graphs.policy import canonical_rule_name
 
     for f in fields(c):
         if f.name != "warnings":
@@ -150,12 +150,13 @@ def _validate(c: ServiceConfig) -> None:
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 254:
             raise ConfigError(f"vehicle ids must be integers in 1..254, got {v!r}")
     try:
-        parse_criterion(c.criterion)
+        key = canonical_rule_name(c.criterion)
     except InputError as exc:
         raise ConfigError(f"criterion: {exc}") from exc
+    object.__setattr__(c, "criterion", key)
     if c.estimator not in ESTIMATORS:
         raise ConfigError(f"estimator must be one of {ESTIMATORS}, got {c.estimator!r}")
-    positive_int = {"candidates": (8, 100_000), "lag": (2, 100_000), "horizon": (1, 1000)}
+    positive_int = {"candidates": (8, 100_000), "lag": (2, 100_000)}
     for name, (lo, hi) in positive_int.items():
         v = getattr(c, name)
         if not lo <= v <= hi:

@@ -10,9 +10,10 @@ so replaying a journal (:func:`replay_events`) rebuilds exactly the live state.
 Mission controller, per vehicle (ArduPilot Rover conventions)::
 
     waiting (no heartbeat) -> configuring (DO_SET_MODE GUIDED, ARM, retried until the
-    heartbeat shows GUIDED + armed) -> ready -> moving (SET_POSITION_TARGET_LOCAL_NED,
+    heartbeat shows GUIDED + armed) -> ready -> [a first bearing of its own, or
+    bearing_timeout] -> moving (SET_POSITION_TARGET_LOCAL_NED,
     type_mask 3580) -> awaiting-bearing (arrived within tolerance) -> [bearing: update]
-    -> plan the next step ... -> done (step or covariance budget met)
+    -> plan the next step (graphs.policy.next_heading) ... -> done (step or covariance budget met)
 
     heartbeat lost for heartbeat_timeout -> lost: stop commanding, report; heartbeat
     back -> configuring again (GCS failsafe may have put it in HOLD) -> resend the target.
@@ -42,12 +43,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.bridges.messages import Bearing, Diagnostics, Estimate, MessageError, Plan
 from robustloc.errors import ConfigError, InputError, RobustlocError
-from robustloc.graphs.criteria import parse_criterion
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
-from robustloc.graphs.guard import TrapGuard
-from robustloc.graphs.models import azimuth, azimuth_gradient, wrap_angle
-from robustloc.graphs.planner import PlannerState, plan_heading
-from robustloc.service.config import ServiceConfig
+from robustloc.graphs.models import wrap_angle
+from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
+from robustloc.service.config import RUNTIME_KEYS, ServiceConfig
 from robustloc.service.journal import Journal, JournalError, JournalEvent
 
 log = logging.getLogger(__name__)
@@ -153,6 +152,8 @@ class VehicleState:
     resends: int = 0
     arrival_time: float | None = None
     arrival_wall: float = 0.0
+    ready_wall: float = 0.0          # wall when the link last became ready
+    bearings_used: int = 0           # its bearings the estimator took (its first look is one)
     steps: int = 0
     last_bearing_time: float = -math.inf
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
@@ -227,6 +228,7 @@ class ServiceCore:
         self.clock = clock
         self.scenario = config.scenario_obj()
         self.est = make_estimator(config.estimator, estimator_config(config))
+        self._rule_rng = np.random.default_rng()   # the random baseline's draws only
         self.vehicles = {v: VehicleState(v) for v in config.vehicles}
         self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
         self.counters: Counter = Counter()
@@ -261,8 +263,9 @@ class ServiceCore:
         for ev in events:
             p = ev.payload
             if ev.kind == "config":
-                try:
-                    self.config = self.config.with_changes(p["config"], runtime_only=True)
+                try:   # keys of another version (not runtime settings now) are left out
+                    known = {k: v for k, v in p["config"].items() if k in RUNTIME_KEYS}
+                    self.config = self.config.with_changes(known, runtime_only=True)
                 except ConfigError as exc:
                     log.warning("journal config event %d ignored: %s", ev.seq, exc)
                 continue
@@ -296,6 +299,7 @@ class ServiceCore:
                 vs.pose_times.append(p["time"])
                 vs.pose_belief.append(tuple(p["belief"]))
             elif ev.kind == "bearing":
+                vs.bearings_used += 1
                 vs.last_bearing_time = max(vs.last_bearing_time, p["time"])
                 vs.remember((p["time"], p["azimuth_raw"]), p["time"], self.config.reorder_window)
                 if p.get("completes_step"):
@@ -481,14 +485,15 @@ class ServiceCore:
         vs.remember((b.time, b.azimuth), b.time, self.config.reorder_window)
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
 
-    def _plan_from(self) -> dict[str, list[float]]:
+    def _plan_from(self, now: float) -> dict[str, list[float]]:
         """The vehicles that will be planned after the coming update (idle or completing a
         step, ready, mission running) and the telemetry sample each plans from: journaled
         with the update, they make the plans a function of the journal (:meth:`_replan`)."""
         if self.mission != "running":
             return {}
         return {str(vs.vehicle): list(vs.telemetry[-1]) for vs in self.vehicles.values()
-                if vs.phase in ("idle", "completing") and vs.link == "ready" and vs.telemetry}
+                if vs.phase in ("idle", "completing") and vs.link == "ready" and vs.telemetry
+                and self._looked(vs, now, staged=True)}
 
     def flush(self, now: float) -> None:
         """Apply the staged events, run one estimator update, plan every idle vehicle (in
@@ -510,7 +515,7 @@ class ServiceCore:
         staged, self._staged = self._staged, []
         n_bearings = sum(1 for kind, _v, _e in staged if kind == "bearing")
         marker: dict[str, Any] = {"bearings": n_bearings}
-        plan_from = self._plan_from()
+        plan_from = self._plan_from(now)
         if plan_from:
             marker["plan_from"] = plan_from
         batch = staged + [("update", None, marker)]
@@ -553,6 +558,7 @@ class ServiceCore:
                 self.counters["odometry.accepted"] += 1
             elif kind == "bearing":
                 self.counters["bearing.accepted"] += 1
+                self.vehicles[v].bearings_used += 1
                 if ev["completes_step"]:
                     completed.append(self.vehicles[v])
         self.timings["update_ms"] = 1e3 * (time.perf_counter() - t0)
@@ -564,7 +570,7 @@ class ServiceCore:
             vs.phase, vs.target, vs.arrival_time = "idle", None, None
         for vs in completed:
             self._check_budgets(vs)
-        decisions = [(vs, self._decide(vs)) for vs in self.vehicles.values() if self._can_plan(vs)]
+        decisions = [(vs, self._decide(vs)) for vs in self.vehicles.values() if self._can_plan(vs, now)]
         self.timings["compute_ms"] = 1e3 * (time.perf_counter() - t0)
         return snap, refused, decisions
 
@@ -704,7 +710,7 @@ class ServiceCore:
         if not vs.clock_checked:
             return   # until a telemetry sample in order (:meth:`handle_mavlink`)
         if vs.mode == GUIDED and vs.armed:
-            vs.link = "ready"
+            vs.link, vs.ready_wall = "ready", now
             log.info("vehicle %d ready (GUIDED, armed)", vs.vehicle)
             if self.mission == "running":
                 self._resume_vehicle(vs, now)
@@ -761,8 +767,17 @@ class ServiceCore:
             self._set_mission("completed", f"step budget met: {self.config.max_steps} steps per vehicle"
                               + (f" (vehicles {out} rebooted and left)" if out else ""))
 
-    def _can_plan(self, vs: VehicleState) -> bool:
-        return vs.phase == "idle" and vs.link == "ready" and self.mission == "running" and bool(vs.telemetry)
+    def _can_plan(self, vs: VehicleState, now: float) -> bool:
+        return (vs.phase == "idle" and vs.link == "ready" and self.mission == "running" and bool(vs.telemetry)
+                and self._looked(vs, now))
+
+    def _looked(self, vs: VehicleState, now: float, staged: bool = False) -> bool:
+        """The vehicle's first look before its first move: the estimator has a bearing of
+        its own (the decision rule turns from it; ``staged``: or one is staged for the
+        coming update), or it has waited ``bearing_timeout`` s for one since it became
+        ready (then the rule keeps its heading)."""
+        return (vs.bearings_used > 0 or (staged and vs.last_bearing_time > -math.inf)
+                or now - vs.ready_wall > self.config.bearing_timeout)
 
     def _decide(self, vs: VehicleState) -> Plan:
         """Choose the vehicle's next target and take it as pending (in memory only)."""
@@ -786,7 +801,7 @@ class ServiceCore:
         self.out.publish("plan", plan.to_bytes())
 
     def _plan_and_send(self, vs: VehicleState, now: float) -> None:
-        if not self._can_plan(vs):
+        if not self._can_plan(vs, now):
             return
         plan = self._decide(vs)
         self.journal.append("plan", plan.to_dict(), vehicle=vs.vehicle)
@@ -804,40 +819,20 @@ class ServiceCore:
         self.out.commands_sent()
 
     def plan(self, vs: VehicleState) -> tuple[float, str, float]:
-        """Choose the next heading of ``vs``: (heading rad, criterion used, score)."""
-        snap = self.snapshot
-        positions, azimuths = self.est.bearing_arrays()
-        cur_pose = self.est.pose(vs.vehicle)
-        current = np.asarray(cur_pose[:2])
-        if snap is None or snap.source is None or len(azimuths) < 2:
-            # nothing to aim at yet: turn perpendicular to our latest bearing (a circle
-            # about the source, the identification intuition), else keep the heading
-            rows = self.est.bearings.array
-            mine = np.flatnonzero(rows[:, 0] == vs.vehicle)
-            if mine.size:
-                last = self.est.bearings[int(mine[-1])]
-                return wrap_angle(self.est.world_azimuth(last) + math.pi / 2), "fallback-perpendicular", 0.0
-            return float(cur_pose[2]), "fallback-heading", 0.0
-        criterion = parse_criterion(self.config.criterion)
-        joint = self.est.joint_covariance(vs.vehicle) if criterion.family == "posterior" else None
-        if criterion.family == "posterior" and joint is None:
-            criterion = parse_criterion("identification-d")   # graph has no source yet
-        source = np.asarray(snap.source)
-        # other vehicles' pending moves: their predicted bearings at their targets
-        for o in self.vehicles.values():
-            if o is vs or o.target is None or o.phase not in ("moving", "awaiting-bearing"):
-                continue
-            tgt = np.asarray(o.target)
-            positions = np.vstack([positions, tgt])
-            azimuths = np.append(azimuths, azimuth(source, tgt))
-            if joint is not None:
-                joint = _predicted_update(joint, source, tgt, self.scenario.bearing_std)
-        state = PlannerState(positions, azimuths, source, current, self._step(), self.scenario.motion_noise,
-                             self.scenario.bearing_std, self.scenario.model_sigma, joint)
-        guard = TrapGuard() if self.config.guard else TrapGuard.off()
-        result = plan_heading(state, criterion, candidates=self.config.candidates, refine=self.config.refine,
-                              guard=guard, horizon=self.config.horizon)
-        return float(result.heading), result.criterion.key, float(result.score)
+        """Choose the next heading of ``vs`` with the decision rule (graphs.policy): (heading
+        rad, criterion used or the fallback's mode, score)."""
+        rule = parse_rule(self.config.criterion, guard=self.config.guard, candidates=self.config.candidates,
+                          refine=self.config.refine)
+        # other vehicles' pending moves: their targets, measured there as predicted
+        pending = [o.target for o in self.vehicles.values()
+                   if o is not vs and o.target is not None and o.phase in ("moving", "awaiting-bearing")]
+        sc = self.scenario
+        know = knowledge_from_estimator(self.est, self.snapshot, vs.vehicle, rule, step=self._step(),
+                                        motion=sc.motion_noise, bearing_std=sc.bearing_std,
+                                        model_sigma=sc.model_sigma, pending=pending)
+        dec = next_heading(know, rule, self._rule_rng)
+        label = dec.used if dec.mode in ("plan", "warmup", "fallback-identification") else dec.mode
+        return dec.heading, label or rule.name, dec.score
 
     def publish_estimate(self) -> None:
         snap = self.snapshot
@@ -992,15 +987,3 @@ class ServiceCore:
 
 def _no_constant(name: str) -> float:
     raise ValueError(f"non-finite number {name} is not allowed")
-
-
-def _predicted_update(joint: np.ndarray, source: np.ndarray, at: np.ndarray, sigma: float) -> np.ndarray:
-    """(u_K, s) covariance after another vehicle's predicted bearing of the source from ``at``
-    (its position uncertainty is not in ``joint``; first-order Kalman update on s)."""
-    g = azimuth_gradient(source, at)
-    h = np.zeros(4)
-    h[2:] = g
-    s = float(h @ joint @ h) + sigma**2
-    k = joint @ h / s
-    out = joint - np.outer(k, h @ joint)
-    return 0.5 * (out + out.T)

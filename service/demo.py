@@ -53,7 +53,6 @@ class DemoOptions:
     candidates: int = 360
     estimator: str = "graph"
     guard: bool = True
-    horizon: int = 1
     quiet: bool = False
     timeout: float = 600.0
     prefix: str = "robustloc"
@@ -107,7 +106,6 @@ def run_demo_mission(opts: DemoOptions) -> DemoResult:
             p.unlink()
     config = ServiceConfig(prefix=opts.prefix, vehicles=(1,), scenario=opts.scenario, criterion=opts.criterion,
                            candidates=opts.candidates, estimator=opts.estimator, guard=opts.guard,
-                           horizon=opts.horizon,
                            max_steps=opts.steps, journal=str(journal))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     truth: list[dict] = []

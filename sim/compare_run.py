@@ -6,12 +6,16 @@ Simulated robot (paper §3.3, DESIGN §3):
   MotionNoise.sample(commanded alpha, r)`` (bounded uniform);
 - odometry believes the *commanded* step: the estimator gets the world displacement
   ``r (cos alpha, sin alpha)`` and heading ``alpha``;
-- bearings: ``m = wrap(atan2(s - u_true) + e)``, ``e ~ U(-b, b)``, in the world frame, or
-  in the body frame of the true heading for ``sensor_frame = "body"``.
+- bearings: the SITL's goniometer (sim.sensors.Goniometer) with the scenario's bearing
+  noise, ``m = wrap(atan2(s - u_true) + e)``, in the world frame, or in the body frame of
+  the true heading for ``sensor_frame = "body"``; one at the start, one after each step;
+- headings: the service's decision rule, ``graphs.policy.next_heading``, on the knowledge
+  ``graphs.policy.knowledge_from_estimator`` reads off the estimator.
 
 Randomness: the run's :class:`numpy.random.SeedSequence` is ``SeedSequence([seed, run])``;
-it spawns three independent streams (motion, bearing, strategy). The stream of run i is
-the same for every strategy, so strategies see the same noise draws step by step.
+``sim.sensors.noise_streams`` spawns three independent streams from it (motion, bearing,
+strategy), as it does for a SITL rover seeded ``[seed, run]``. The stream of run i is the
+same for every strategy, so strategies see the same noise draws step by step.
 """
 
 from __future__ import annotations
@@ -24,9 +28,10 @@ import numpy as np
 
 from robustloc.errors import RobustlocError
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
-from robustloc.graphs.models import azimuth, azimuth_gradient, wrap_angle
+from robustloc.graphs.models import azimuth_gradient, wrap_angle
+from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
 from robustloc.sim.scenarios import Scenario
-from robustloc.sim.strategies import Decision, Knowledge, Strategy
+from robustloc.sim.sensors import Goniometer, noise_streams
 
 #: runs.csv columns, in order. Units: m, rad; ``crlb`` = sqrt(tr(J^-1)) m; nan when undefined.
 COLUMNS = ("strategy", "estimator", "run", "seed", "step", "true_x", "true_y", "est_x", "est_y", "error",
@@ -125,44 +130,38 @@ def simulate_run(spec: RunSpec) -> RunResult:
     scn = spec.scenario
     ss = run_seed(spec.seed, spec.run)
     seed_word = int(ss.generate_state(1)[0])
-    rng_motion, rng_bearing, rng_strategy = (np.random.default_rng(s) for s in ss.spawn(3))
+    rng_motion, rng_bearing, rng_strategy = noise_streams(ss)
     src = scn.source_array
     u_true = scn.start_array.copy()
     th_true = scn.start_heading
-    motion, step, bound = scn.motion_noise, scn.step, scn.bearing_bound
-    body = scn.sensor_frame == "body"
-    frame = "body" if body else "world"
-    strategy = Strategy(spec.strategy, step=step, motion=motion, bearing_std=scn.bearing_std,
-                        model_sigma=scn.model_sigma, initial_range=float(np.hypot(*(src - u_true))),
-                        guard=spec.guard, candidates=spec.candidates)
+    motion, step, noise = scn.motion_noise, scn.step, scn.bearing_noise_model
+    frame = scn.sensor_frame
+    gonio = Goniometer(src, frame, rng_bearing)
+    rule = parse_rule(spec.strategy, guard=spec.guard, candidates=spec.candidates)
+    initial_range = float(np.hypot(*(src - u_true)))
     est = make_estimator(spec.estimator, EstimatorConfig(bearing_std=scn.bearing_std, motion=motion))
     est.add_vehicle(1, (u_true[0], u_true[1], th_true))
     crlb = CrlbAccumulator(src, scn.bearing_std)
 
     def bearing() -> float:
-        m = wrap_angle(azimuth(src, u_true) + rng_bearing.uniform(-bound, bound))
-        return wrap_angle(m - th_true) if body else m
+        return gonio.measure(1, 0.0, u_true, th_true, noise).azimuth
 
     est.add_bearing(1, bearing(), frame=frame)
     crlb.add(u_true)
     snap = est.update()
-    first_azimuth = float(est.bearing_arrays()[1][0])
-    need_joint = strategy.family == "posterior"
     rows = []
     failures = planner_errors = 0
     crash = ""
-    alpha = first_azimuth - math.pi / 2
+    alpha = float(est.pose(1)[2])
     for k in range(1, spec.steps + 1):
         if not crash:
-            positions, azimuths = est.bearing_arrays()
-            joint = est.joint_covariance(1) if need_joint else None
-            know = Knowledge(positions=positions, azimuths=azimuths, current=est.pose(1)[:2], source=snap.source,
-                             joint_cov=joint, step_index=k - 1, first_azimuth=first_azimuth)
+            know = knowledge_from_estimator(est, snap, 1, rule, step=step, motion=motion, bearing_std=scn.bearing_std,
+                                            model_sigma=scn.model_sigma, reference_range=initial_range)
             try:
-                dec = strategy.choose(know, rng_strategy)
+                dec = next_heading(know, rule, rng_strategy)
             except RobustlocError:
                 planner_errors += 1
-                dec = Decision(float(wrap_angle(azimuths[-1] - math.pi / 2)), math.nan, "", "planner-error")
+                dec = Decision(float(wrap_angle(know.own_azimuth - math.pi / 2)), math.nan, "", "planner-error")
         else:
             dec = Decision(alpha, math.nan, "", "estimator-crash")
         alpha = dec.heading

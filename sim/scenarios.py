@@ -14,7 +14,10 @@ TOML keys (all optional, defaults = paper-2016)::
     step = 0.01                  # m per step
     step_rel_bound = 0.01        # relative, bounded uniform
     heading_bound_deg = 0.1      # bounded uniform
-    bearing_bound_deg = 10.0     # bounded uniform
+    bearing_bound_deg = 10.0     # bounded uniform; the other kinds keep its std, bound/sqrt(3)
+    bearing_noise = "uniform"    # "uniform" | "gaussian" | "student-t"
+    bearing_dof = 3.0            # degrees of freedom of "student-t" (> 2)
+    outlier_rate = 0.0           # fraction of bearings uniformly wrong on the circle
     model_sigma = 0.0            # sigma_f, model discrepancy of the implicit residual, m
     sensor_frame = "world"       # "world" (goniometer azimuth) or "body" (bearing in robot frame)
     steps = 120
@@ -29,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from robustloc.errors import ConfigError
-from robustloc.graphs.models import MotionNoise, uniform_std
+from robustloc.errors import ConfigError, InputError
+from robustloc.graphs.models import BearingNoise, MotionNoise, uniform_std
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,9 @@ class Scenario:
     bearing_bound_deg: float = 10.0
     model_sigma: float = 0.0
     sensor_frame: str = "world"
+    bearing_noise: str = "uniform"
+    bearing_dof: float = 3.0
+    outlier_rate: float = 0.0
     steps: int = 120
 
     def __post_init__(self) -> None:
@@ -66,6 +72,10 @@ class Scenario:
             raise ConfigError(f"scenario {self.name!r}: sensor_frame must be 'world' or 'body', got {self.sensor_frame!r}")
         if not isinstance(self.steps, int) or isinstance(self.steps, bool) or self.steps < 1:
             raise ConfigError(f"scenario {self.name!r}: steps must be a positive integer, got {self.steps!r}")
+        try:
+            self.bearing_noise_model
+        except InputError as exc:
+            raise ConfigError(f"scenario {self.name!r}: {exc}") from exc
         if math.dist(self.source, self.start) == 0.0:
             raise ConfigError(f"scenario {self.name!r}: start must differ from source")
 
@@ -83,6 +93,11 @@ class Scenario:
     def bearing_std(self) -> float:
         """rad, bound/sqrt(3)"""
         return uniform_std(self.bearing_bound)
+
+    @property
+    def bearing_noise_model(self) -> BearingNoise:
+        """The goniometer's error model (kind, std = bound/sqrt(3), dof, outlier rate)."""
+        return BearingNoise(self.bearing_noise, self.bearing_std, self.bearing_dof, self.outlier_rate)
 
     @property
     def start_heading(self) -> float:

@@ -5,9 +5,11 @@ source), never at the rover's dead-reckoned belief. Frames (DESIGN §2): world =
 LOCAL_NED plane, x north, y east, metres; angles in rad from +x toward +y.
 
 The goniometer is the paper's sensor (Massein et al. 2016 §3.3): azimuth of the
-source with a bounded-uniform error, ``m = atan2(s - u) + e``, ``e ~ U(-b, b)``,
-reported with ``sigma = b / sqrt(3)``. In ``body`` frame the robot's true heading is
-subtracted: ``m = atan2(s - u) - theta + e``.
+source with an error drawn from the mission's :class:`~robustloc.graphs.models.BearingNoise`
+(the paper's: bounded uniform, ``e ~ U(-b, b)``), ``m = atan2(s - u) + e``, reported with
+the model's ``sigma`` (b / sqrt(3) for the paper's). In ``body`` frame the robot's true
+heading is subtracted: ``m = atan2(s - u) - theta + e``. It is the one goniometer of
+sim/: the SITL rover and the comparison's runner both measure with it.
 
 Every draw comes from the generator handed in, one draw per reading, so a seeded run
 is reproducible whatever the wall-clock timing.
@@ -16,14 +18,13 @@ is reproducible whatever the wall-clock timing.
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from robustloc.errors import InputError
-from robustloc.graphs.models import azimuth, uniform_std, wrap_angle
+from robustloc.graphs.models import BearingNoise, azimuth, wrap_angle
 
 logger = logging.getLogger(__name__)
 
@@ -61,12 +62,23 @@ class BearingReading:
                        sigma=max(self.sigma, MIN_SIGMA), sensor=self.sensor, seq=self.seq)
 
 
+def noise_streams(seed) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    """(motion, bearing, spare) generators of one simulated vehicle: the children of
+    ``SeedSequence(seed)`` (``seed``: an int, a sequence of ints such as ``[seed, run]``,
+    or None for fresh entropy). The SITL rover and the comparison's runner both draw from
+    these, so a rover seeded ``[seed, run]`` meets the noise of comparison run ``run``;
+    the spare stream feeds the rover's camera or a comparison strategy's own draws."""
+    ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    motion, bearing, spare = (np.random.default_rng(c) for c in ss.spawn(3))
+    return motion, bearing, spare
+
+
 class Goniometer:
-    """Bearing sensor with a bounded-uniform error (paper: +-10 deg).
+    """Bearing sensor with the mission's bearing error (paper: uniform +-10 deg).
 
     ``source``: true source position (m, world); ``frame``: ``"world"`` (azimuth) or
     ``"body"`` (bearing relative to the robot's heading); ``rng``: the only source of
-    randomness (one ``uniform`` draw per reading).
+    randomness (:meth:`BearingNoise.sample` draws per reading).
     """
 
     def __init__(self, source, frame: str, rng: np.random.Generator) -> None:
@@ -82,14 +94,14 @@ class Goniometer:
         m = azimuth(self.source, position)
         return wrap_angle(m - heading) if self.frame == "body" else wrap_angle(m)
 
-    def measure(self, vehicle: int, time: float, position, heading: float, bound: float) -> BearingReading:
-        """One reading at true ``position`` (m) / ``heading`` (rad) with error bound ``bound`` (rad)."""
-        if not (math.isfinite(bound) and bound >= 0.0):
-            raise InputError(f"bearing error bound must be finite and >= 0, got {bound!r}")
+    def measure(self, vehicle: int, time: float, position, heading: float, noise: BearingNoise) -> BearingReading:
+        """One reading at true ``position`` (m) / ``heading`` (rad) with error model ``noise``."""
+        if not isinstance(noise, BearingNoise):
+            raise InputError(f"goniometer noise must be a BearingNoise, got {noise!r}")
         truth = self.true_bearing(position, heading)
-        err = float(self._rng.uniform(-bound, bound))
+        err = noise.sample(self._rng)
         reading = BearingReading(vehicle=vehicle, time=float(time), azimuth=wrap_angle(truth + err),
-                                 frame=self.frame, sigma=uniform_std(bound), true_azimuth=truth,
+                                 frame=self.frame, sigma=noise.std, true_azimuth=truth,
                                  seq=self._seq)
         self._seq += 1
         return reading
@@ -99,7 +111,7 @@ class CameraSensor:
     """Renders frames of the source with the bridges' renderer from the true geometry.
 
     The picture shows the source at the true bearing plus the scenario's
-    bounded-uniform error (the vision bridge measures it back), in the scenario's
+    bearing error (the vision bridge measures it back), in the scenario's
     frame: ``body`` (azimuth 0 = the robot's heading) or ``world`` (a north-up
     panorama). ``model``: a camera model of :mod:`robustloc.bridges.vision`
     (``Equirectangular360()`` by default). The header's ``heading`` is the robot's
@@ -114,10 +126,10 @@ class CameraSensor:
         self._gonio = Goniometer(source, frame, rng)
         self._rng = rng
 
-    def capture(self, vehicle: int, time: float, position, heading: float, bound: float,
+    def capture(self, vehicle: int, time: float, position, heading: float, noise: BearingNoise,
                 reported_heading: float | None = None) -> tuple[BearingReading, bytes]:
         """(the reading the picture shows, encoded frame bytes) at the true pose."""
-        reading = self._gonio.measure(vehicle, time, position, heading, bound)
+        reading = self._gonio.measure(vehicle, time, position, heading, noise)
         image = self._vision.render_frame(reading.azimuth, self.model, self._rng)
         meta = self._vision.FrameMeta(time=float(time), vehicle=vehicle, camera=self.model, frame=reading.frame,
                                       heading=None if reported_heading is None else float(reported_heading),

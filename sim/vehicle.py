@@ -47,9 +47,9 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.errors import ConfigError, InputError, TransportError
-from robustloc.graphs.models import MotionNoise, wrap_angle
+from robustloc.graphs.models import BEARING_NOISE_KINDS, BearingNoise, MotionNoise, uniform_std, wrap_angle
 from robustloc.sim.scenarios import Scenario
-from robustloc.sim.sensors import BearingReading, CameraSensor, Goniometer
+from robustloc.sim.sensors import BearingReading, CameraSensor, Goniometer, noise_streams
 
 logger = logging.getLogger(__name__)
 
@@ -158,7 +158,13 @@ def default_params(scenario: Scenario, vehicle: int) -> list[Param]:
         Param("SIM_STEP_ERR", scenario.step_rel_bound, _REAL32, 0.0, 1.0, "relative step-length error bound"),
         Param("SIM_HDG_ERR", scenario.heading_bound_deg, _REAL32, 0.0, 180.0, "deg, heading error bound"),
         Param("SIM_BRG_ERR", scenario.bearing_bound_deg, _REAL32, 0.0, 180.0, "deg, bearing error bound"),
-        Param("SIM_BRG_RATE", 0.0, _REAL32, 0.0, 50.0, "Hz, bearings while stationary (0 = only on arrival)"),
+        Param("SIM_BRG_DIST", BEARING_NOISE_KINDS.index(scenario.bearing_noise), _INT8, 0, len(BEARING_NOISE_KINDS) - 1,
+              "bearing error: " + ", ".join(f"{i} {k}" for i, k in enumerate(BEARING_NOISE_KINDS))
+              + " (std = SIM_BRG_ERR / sqrt(3))"),
+        Param("SIM_BRG_DOF", scenario.bearing_dof, _REAL32, 2.001, 1000.0, "degrees of freedom of the student-t error"),
+        Param("SIM_BRG_OUTL", scenario.outlier_rate, _REAL32, 0.0, 0.999, "fraction of bearings uniformly wrong"),
+        Param("SIM_BRG_RATE", 0.0, _REAL32, 0.0, 50.0,
+              "Hz, bearings while stationary (0 = only when armed and on arrival)"),
     ]
 
 
@@ -266,12 +272,11 @@ class Rover:
         self.scenario = scenario
         self.vehicle = vehicle
         self.seed_sequence = np.random.SeedSequence(seed)
-        motion_ss, gonio_ss, camera_ss = self.seed_sequence.spawn(3)
-        self._motion_rng = np.random.default_rng(motion_ss)
-        self.goniometer = Goniometer(scenario.source, scenario.sensor_frame, np.random.default_rng(gonio_ss))
+        self._motion_rng, gonio_rng, camera_rng = noise_streams(self.seed_sequence)
+        self.goniometer = Goniometer(scenario.source, scenario.sensor_frame, gonio_rng)
         self.camera: CameraSensor | None = None
         if camera is not None:
-            self.camera = CameraSensor(scenario.source, scenario.sensor_frame, np.random.default_rng(camera_ss),
+            self.camera = CameraSensor(scenario.source, scenario.sensor_frame, camera_rng,
                                        model=None if camera is True else camera)
         self.params = ParamTable(default_params(scenario, vehicle))
         for name, value in (params or {}).items():
@@ -578,9 +583,15 @@ class Rover:
         self.text(M.MAV_SEVERITY_INFO, "Reached destination")
         self._send(self._mav.mission_item_reached_encode(0))
 
+    def bearing_noise(self) -> BearingNoise:
+        """The goniometer's error model from the SIM_BRG_* parameters."""
+        kind = BEARING_NOISE_KINDS[int(self.params["SIM_BRG_DIST"])]
+        return BearingNoise(kind, uniform_std(math.radians(self.params["SIM_BRG_ERR"])),
+                            float(self.params["SIM_BRG_DOF"]), float(self.params["SIM_BRG_OUTL"]))
+
     def _take_bearing(self, event: str) -> None:
-        bound = math.radians(self.params["SIM_BRG_ERR"])
-        reading = self.goniometer.measure(self.vehicle, self.time_ms / 1000.0, self.true_pos, self.true_heading, bound)
+        noise = self.bearing_noise()
+        reading = self.goniometer.measure(self.vehicle, self.time_ms / 1000.0, self.true_pos, self.true_heading, noise)
         for sink in list(self.bearing_sinks):
             self._call_sink(sink, reading)
         extra: dict[str, Any] = {"bearing": {"measured": reading.azimuth, "true": reading.true_azimuth,
@@ -588,7 +599,7 @@ class Rover:
         if self.camera is not None and self.camera_sinks:
             try:
                 shot, payload = self.camera.capture(self.vehicle, self.time_ms / 1000.0, self.true_pos,
-                                                    self.true_heading, bound, reported_heading=self.belief_heading)
+                                                    self.true_heading, noise, reported_heading=self.belief_heading)
             except Exception:  # the renderer is foreign code: a failed frame must not stop the vehicle
                 self.sink_errors += 1
                 logger.exception("camera frame failed")
@@ -631,6 +642,9 @@ class Rover:
                 return False
             self.armed = True
             self.text(M.MAV_SEVERITY_INFO, "Throttle armed")
+            # the first look before moving: a bearing at the pose where the vehicle arms
+            self._send_position()
+            self._take_bearing("armed")
         else:
             self._stop()
             self.armed = False

@@ -142,7 +142,7 @@ def test_unknown_strategy_is_one_line_error_exit_1(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 1
     assert len(err.strip().splitlines()) == 1
-    assert "unknown strategy" in err and "bogus" in err
+    assert "unknown rule" in err and "bogus" in err
     assert not out.exists()
 
 

@@ -118,7 +118,7 @@ def test_sigkill_at_random_steps_resumes_and_matches_uninterrupted_run(tmp_path)
     finally:
         ref.stop()
     _ref_events, ref_bearings, ref_final = ref.result()
-    assert len(ref_bearings) == STEPS and sum(b[2] for b in ref_bearings) == STEPS
+    assert len(ref_bearings) == STEPS + 1 and sum(b[2] for b in ref_bearings) == STEPS   # + the arming look
 
     # the crashed run: the same seed, SIGKILL at >= 5 seeded points
     rng = random.Random(2024)
@@ -141,15 +141,16 @@ def test_sigkill_at_random_steps_resumes_and_matches_uninterrupted_run(tmp_path)
         fired.append((step, mode))
         restart.set()
 
+    # kill points count the rover's arrivals: its bearing 0 is the arming look
     def on_bearing_sink(reading) -> None:   # SITL thread, before the bearing is put on Zenoh
-        k = len(run.bearings_published)     # this reading is not appended yet (sink order)
+        k = len(run.bearings_published) - 1  # this reading is not appended yet (sink order)
         fire(k, "before-bearing")
         fire(k, "delay")
 
     run.sitl.rover.bearing_sinks.insert(0, on_bearing_sink)
     subs = [
         run.session.declare_subscriber(keys.bearing("robustloc", 1),
-                                       lambda s: fire(len(run.bearings_published) - 1, "after-bearing")),
+                                       lambda s: fire(len(run.bearings_published) - 2, "after-bearing")),
         run.session.declare_subscriber(keys.plan("robustloc"),
                                        lambda s: fire(json.loads(s.payload.to_bytes())["step"], "after-plan")),
     ]
@@ -181,7 +182,7 @@ def test_sigkill_at_random_steps_resumes_and_matches_uninterrupted_run(tmp_path)
     strip = lambda rs: [(r["event"], r["x"], r["y"], r["time"]) for r in rs]  # noqa: E731
     assert strip(run.truth) == strip(ref.truth)
     # the same estimate to 1e-9
-    assert final.bearings == ref_final.bearings == STEPS
+    assert final.bearings == ref_final.bearings == STEPS + 1   # + the arming look
     np.testing.assert_allclose(final.source, ref_final.source, rtol=0, atol=1e-9)
     np.testing.assert_allclose(final.source_cov, ref_final.source_cov, rtol=0, atol=1e-9)
     restarts = sum(1 for e in events if e.kind == "config" and e.payload.get("reason") == "restart")

@@ -210,7 +210,7 @@ def test_heartbeat_lost_5s_service_stops_commanding_failsafe_holds_then_resumes(
     assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: steps}
     with Journal(tmp_path / "journal.db") as j:
         bearings = [e.payload for e in j.events(("bearing",))]
-    arrivals = [r for r in rig.truth if r["event"] == "arrival"]
+    arrivals = [r for r in rig.truth if "bearing" in r]   # the arming look and each arrival
     assert len(bearings) == len(arrivals) and sum(b["completes_step"] for b in bearings) == steps
 
 
@@ -242,5 +242,5 @@ def test_sitl_zenoh_peer_closed_and_reopened_link_recovers_without_service_resta
     assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: steps}
     with Journal(tmp_path / "journal.db") as j:
         bearings = [(e.payload["time"], e.payload["azimuth"]) for e in j.events(("bearing",))]
-    arrivals = [r for r in rig.truth if r["event"] == "arrival"]
+    arrivals = [r for r in rig.truth if "bearing" in r]   # the arming look and each arrival
     assert len(bearings) == len(set(bearings)) == len(arrivals)   # none lost, none twice

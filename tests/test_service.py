@@ -95,12 +95,12 @@ def test_thirty_step_mission_converges_journals_every_bearing_and_plan(tmp_path)
         m.close()
     assert state["mission"]["state"] == "completed"
     assert state["mission"]["steps"] == {1: 30}
-    # every bearing the rover took is in the journal, once
+    # every bearing the rover took (the arming look, then one per step) is in the journal, once
     with Journal(tmp_path / "journal.db") as j:
         bearings = [e.payload for e in j.events(("bearing",))]
         plans = [e.payload for e in j.events(("plan",))]
-    assert len(bearings) == 30
-    assert len({(b["time"], b["azimuth"]) for b in bearings}) == 30
+    assert len(bearings) == 31
+    assert len({(b["time"], b["azimuth"]) for b in bearings}) == 31
     # the plan topic carried every heading the journal decided
     assert [round(p.heading, 12) for p in m.plans] == [round(p["heading"], 12) for p in plans]
     assert len(plans) == 30
@@ -216,7 +216,8 @@ def test_mission_pause_resume_and_bearing_rejections(tmp_path):
             assert resumed["mission"]["state"] == "running"
             assert svc.wait(timeout=60)
             with Journal(tmp_path / "journal.db") as j:
-                assert j.count("bearing") == 12   # the rejected ones never reached the journal
+                # the arming look and 12 steps: the rejected ones never reached the journal
+                assert j.count("bearing") == 13
         m.stop_sims()
     finally:
         m.close()
@@ -233,7 +234,7 @@ def test_two_vehicles_share_one_graph(tmp_path):
     finally:
         m.close()
     assert state["mission"]["steps"] == {1: 10, 2: 10}
-    assert state["estimate"]["bearings"] == 20
+    assert state["estimate"]["bearings"] == 22   # each vehicle's arming look, 10 steps each
     assert {p.vehicle for p in m.plans} == {1, 2}
     final = m.estimates[-1]
     assert set(final.poses) == {1, 2}

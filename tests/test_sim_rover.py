@@ -185,9 +185,12 @@ def test_pymavlink_client_full_session(sitl_factory):
     guided_armed(gcs)
     hb = gcs.recv("HEARTBEAT", lambda m: m.custom_mode == GUIDED and m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
     assert hb is not None and hb.system_status == M.MAV_STATE_ACTIVE
+    # arming takes the first look: a bearing at the start pose, before any move
+    first = bearings.get(timeout=2)
+    assert first.seq == 0 and first.time == 0.0
 
     targets = [(0.01, 0.0), (0.01, 0.01), (0.02, 0.015)]
-    for i, (x, y) in enumerate(targets):
+    for i, (x, y) in enumerate(targets, start=1):
         gcs.target(x, y)
         pos = gcs.recv("LOCAL_POSITION_NED", lambda m: math.hypot(m.x - x, m.y - y) < 1e-6, timeout=3)
         assert pos is not None, f"never converged to target {i}"
@@ -301,6 +304,7 @@ def test_gcs_failsafe_holds_within_timeout(sitl_factory):
 def _drive(seed: int, sitl_factory) -> list[bytes]:
     v, gcs, truth, bearings = sitl_factory(seed=seed)
     guided_armed(gcs)
+    bearings.get(timeout=3)   # the arming bearing, at the start pose
     for k in range(5):
         gcs.target(0.01 * (k + 1), 0.003 * k)
         bearings.get(timeout=3)
@@ -312,11 +316,12 @@ def test_lockstep_is_deterministic_for_a_seed(sitl_factory):
     a = _drive(11, sitl_factory)
     b = _drive(11, sitl_factory)
     c = _drive(12, sitl_factory)
-    assert len(a) == 6 and a == b
+    assert len(a) == 7 and a == b   # start, armed, 5 arrivals
     assert a != c
     times = [json.loads(t)["time"] for t in a]
     # simulated time only: strictly increasing, whole 20 ms ticks, about 0.1 s per 1 cm step
-    assert all(t1 > t0 for t0, t1 in zip(times, times[1:]))
+    assert times[0] == times[1] == 0.0   # start and the arming look: no time passes idle
+    assert all(t1 > t0 for t0, t1 in zip(times[1:], times[2:]))
     assert all(abs(t / 0.02 - round(t / 0.02)) < 1e-9 for t in times)
     assert times[-1] == pytest.approx(0.58)
 
@@ -465,6 +470,7 @@ def test_cli_sim_runs_and_answers(tmp_path):
 def test_realtime_clock_follows_the_wall(sitl_factory):
     v, gcs, truth, bearings = sitl_factory(lockstep=False)
     guided_armed(gcs)
+    bearings.get(timeout=3)   # the arming look
     t0 = time.monotonic()
     first = gcs.recv("LOCAL_POSITION_NED")
     gcs.target(0.05, 0.0)  # 0.5 s at the default 0.1 m/s
@@ -492,10 +498,11 @@ def test_tcp_transport_and_sink_failures_do_not_stop_the_rover():
         try:
             assert gcs.recv(("HEARTBEAT", "ATTITUDE"), lambda m: m.get_srcSystem() == 1, timeout=5, since=0)
             guided_armed(gcs)
+            assert good.get(timeout=3).seq == 0   # the arming look
             gcs.target(0.0, 0.01)
-            assert good.get(timeout=3).seq == 0
+            assert good.get(timeout=3).seq == 1
             assert gcs.recv("STATUSTEXT", lambda m: "Reached destination" in m.text) is not None
-            assert v.rover.sink_errors == 1 and v.state().legs_completed == 1
+            assert v.rover.sink_errors == 2 and v.state().legs_completed == 1
         finally:
             gcs.close()
 

@@ -47,6 +47,9 @@ def test_gcs_link_drives_rover_and_bearing_arrives(zenoh_pair):
         assert _command(link, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED).result == \
             M.MAV_RESULT_ACCEPTED
         assert _command(link, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+        # arming takes the first look: a bearing (and a frame) at the start pose
+        assert Bearing.from_bytes(_get(bearings, 'arming bearing', sitl)).time == 0.0
+        assert vision.decode_frame(_get(frames, 'arming frame', sitl))[1].time == 0.0
         link.send(link.mav.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
                                                                 0.01, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
         pos = link.recv_match("LOCAL_POSITION_NED", timeout=5, condition=lambda m: abs(m.x - 0.01) < 1e-6)

@@ -1,0 +1,85 @@
+"""The service over the lockstep SITL against the comparison's run: heading and estimate gaps.
+
+    python benchmarks/lockstep.py [--rules posterior-d,identification-d,lookahead-d,uncertainty-d]
+                                  [--steps 120] [--seed 7] [--runs 0,1,2]
+
+For each rule and run, the service (``robustloc.service.daemon.Service``) drives the
+lockstep SITL rover seeded ``[seed, run]`` over real Zenoh sessions on 127.0.0.1 and
+MAVLink, and the comparison simulates its run ``run`` of the same scenario and seed
+(``sim.compare_run.simulate_run``, the same estimator settings). Both take headings with
+``graphs.policy.next_heading``; what differs is MAVLink's float32 positions in the SITL.
+Prints one line per pair and, last, one JSON object ``{"max_heading_diff_rad",
+"max_final_estimate_diff_m", "pairs"}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+from pathlib import Path
+
+from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.graphs.estimator import EstimatorConfig
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.service.demo import free_tcp_port
+from robustloc.service.journal import Journal
+from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
+from robustloc.sim.scenarios import load_scenario
+from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+
+
+def served(scenario_name: str, rule: str, seed: int, run: int, steps: int, tmp: Path) -> tuple[list[float], list[float]]:
+    """(headings the service journaled, its final source estimate)."""
+    scenario = load_scenario(scenario_name)
+    config = ServiceConfig(vehicles=(1,), max_steps=steps, criterion=rule, scenario=scenario_name,
+                           journal=str(tmp / f"{rule}-{run}.db"), lag=EstimatorConfig().lag)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    a = open_session(ZenohSettings(listen=(endpoint,)))
+    b = open_session(ZenohSettings(connect=(endpoint,)))
+    try:
+        sim = SitlVehicle(scenario, SitlConfig(vehicle=1, seed=(seed, run), lockstep=True), session=b)
+        with Service(config, session=a) as svc:
+            with sim:
+                if not svc.wait(timeout=600):
+                    raise SystemExit(f"{rule} run {run}: the mission did not complete")
+            source = svc.core.state()["estimate"]["source"]
+    finally:
+        b.close()
+        a.close()
+    with Journal(config.journal) as j:
+        return [e.payload["heading"] for e in j.events(("plan",))], source
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rules", default="posterior-d,identification-d,lookahead-d,uncertainty-d")
+    ap.add_argument("--scenario", default="paper-2016")
+    ap.add_argument("--steps", type=int, default=120)
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--runs", default="0,1,2")
+    args = ap.parse_args()
+    scenario = load_scenario(args.scenario)
+    worst_h = worst_e = 0.0
+    pairs = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for rule in args.rules.split(","):
+            for run in (int(r) for r in args.runs.split(",")):
+                headings, source = served(args.scenario, rule, args.seed, run, args.steps, Path(tmp))
+                ref = simulate_run(RunSpec(scenario, rule, "graph", run, args.seed, args.steps))
+                compared = [row[COLUMNS.index("heading")] for row in ref.rows]
+                diff = [abs(math.remainder(x - y, 2 * math.pi)) for x, y in zip(headings, compared)]
+                last = ref.rows[-1]
+                gap = math.dist(source, (last[COLUMNS.index("est_x")], last[COLUMNS.index("est_y")]))
+                worst_h, worst_e, pairs = max(worst_h, max(diff)), max(worst_e, gap), pairs + 1
+                print(f"{rule:18s} run {run}: {len(headings)} vs {len(compared)} headings, largest gap "
+                      f"{max(diff):.2e} rad at step {diff.index(max(diff)) + 1}, final estimates {gap:.2e} m apart",
+                      flush=True)
+    print(json.dumps({"max_heading_diff_rad": worst_h, "max_final_estimate_diff_m": worst_e, "pairs": pairs,
+                      "steps": args.steps, "scenario": args.scenario}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,291 @@
+"""The decision rule: the one function that chooses a robot's next heading (DESIGN §1.1, §4).
+
+:func:`next_heading` turns what a vehicle knows (:class:`Knowledge`) into the commanded
+heading alpha_{k+1} (rad, world frame, from +x toward +y). The service's mission loop and
+the comparison's strategies both call it, so a result of ``robustloc compare`` describes
+what ``robustloc serve`` does. :func:`knowledge_from_estimator` builds the knowledge from
+an estimator the same way for both.
+
+Rule names (:func:`parse_rule`), accepted alike by ``compare --strategies``,
+``serve --criterion``, ``demo --criterion`` and the ``service/config`` queryable:
+
+- ``<family>-<name>`` with family ``identification`` (criteria of J_x, eq. 14, maximised),
+  ``uncertainty`` (criteria of the paper's U, eq. 15), ``posterior`` (criteria of the factor
+  graph's source marginal, predicted one step) or ``lookahead`` (posterior criteria after
+  :data:`LOOKAHEAD_HORIZON` bearings along a straight leg), and name ``d``, ``cond``,
+  ``e`` or ``a`` (graphs.criteria). A rule name fixes the horizon.
+- baselines ``random`` (uniform heading each step, from the caller's generator),
+  ``straight`` (perpendicular to the vehicle's first bearing, clockwise) and ``circle``
+  (constant turn rate ``r / rho`` from that heading; rho = ``Knowledge.reference_range``,
+  else the range to the current estimate).
+
+The rule, in order (:func:`next_heading`):
+
+1. baselines answer at once;
+2. before the vehicle has a bearing of its own: keep the current heading;
+3. before an estimate is usable (one exists, is finite, lies ahead of the vehicle's latest
+   bearing and off its current position): turn perpendicular to that bearing, clockwise
+   (``m - pi/2``, the heading that changes the bearing fastest);
+4. otherwise plan (:func:`robustloc.graphs.planner.plan_heading`) on the estimate, with the
+   other vehicles' pending moves taken as already measured there. The trap guard
+   (:class:`~robustloc.graphs.guard.TrapGuard`) applies to the uncertainty, posterior and
+   lookahead families when the rule has it on; the identification family is the paper's
+   baseline as published and is never guarded. A posterior/lookahead rule without a joint
+   covariance yet (the source is not in the graph) plans with identification-d, unguarded.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from robustloc.errors import InputError
+from robustloc.graphs.criteria import NAMES, parse_criterion
+from robustloc.graphs.guard import TrapGuard
+from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient
+from robustloc.graphs.planner import PlannerState, plan_heading
+
+#: bearings scored ahead by the lookahead family (graphs.planner.lookahead_scores)
+LOOKAHEAD_HORIZON = 20
+FAMILIES = ("identification", "uncertainty", "posterior", "lookahead")
+BASELINES = ("random", "straight", "circle")
+#: every rule of the default comparison, in the order tables and figures list them
+RULES: tuple[str, ...] = (
+    "identification-d", "identification-e", "identification-cond",
+    "uncertainty-d", "uncertainty-e", "uncertainty-cond",
+    "posterior-d", "posterior-a", "posterior-e",
+    "lookahead-d", "lookahead-a", "lookahead-e",
+    "random", "straight", "circle",
+)
+FALLBACK = "identification-d"
+
+
+@dataclass(frozen=True)
+class Rule:
+    """A decision rule: its ``name`` (module docstring) and how it plans.
+
+    ``guard``: the trap guard on the uncertainty/posterior/lookahead families;
+    ``candidates``: headings of the planner's grid over (-pi, pi]; ``refine``: local
+    refinement around the grid's best. Build with :func:`parse_rule`.
+    """
+
+    name: str
+    guard: bool = True
+    candidates: int = 360
+    refine: bool = True
+
+    def __post_init__(self) -> None:
+        key = canonical_rule_name(self.name)
+        object.__setattr__(self, "name", key)
+        if not isinstance(self.guard, bool) or not isinstance(self.refine, bool):
+            raise InputError("Rule.guard and Rule.refine must be booleans")
+        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 3:
+            raise InputError(f"Rule.candidates must be an integer >= 3, got {self.candidates!r}")
+
+    @property
+    def family(self) -> str:
+        """"identification" / "uncertainty" / "posterior" / "lookahead" / "baseline"."""
+        return "baseline" if self.name in BASELINES else self.name.partition("-")[0]
+
+    @property
+    def horizon(self) -> int:
+        """Bearings scored ahead: LOOKAHEAD_HORIZON for the lookahead family, else 1."""
+        return LOOKAHEAD_HORIZON if self.family == "lookahead" else 1
+
+    @property
+    def criterion(self):
+        """The planner criterion (graphs.criteria.Criterion), None for a baseline."""
+        if self.family == "baseline":
+            return None
+        fam, _, crit = self.name.partition("-")
+        return parse_criterion(("posterior" if fam == "lookahead" else fam) + "-" + crit)
+
+    @property
+    def needs_joint(self) -> bool:
+        """True when the rule reads the (u_K, s) joint covariance (posterior, lookahead)."""
+        return self.family in ("posterior", "lookahead")
+
+
+def canonical_rule_name(name) -> str:
+    """The canonical spelling of a rule name ("lookahead-o1" -> "lookahead-d"); InputError
+    naming the grammar for anything else."""
+    if not isinstance(name, str):
+        raise InputError(f"rule name must be a string, got {name!r}")
+    text = name.strip().lower()
+    if text in BASELINES:
+        return text
+    fam, sep, crit = text.partition("-")
+    if sep and fam in FAMILIES:
+        base = "posterior" if fam == "lookahead" else fam
+        try:
+            c = parse_criterion(f"{base}-{crit}")
+        except InputError:
+            pass
+        else:
+            return f"{fam}-{c.name}"
+    raise InputError(f"unknown rule {name!r}: use <family>-<criterion> with family one of "
+                     f"{', '.join(FAMILIES)} and criterion one of {', '.join(NAMES)}, "
+                     f"or a baseline ({', '.join(BASELINES)})")
+
+
+def parse_rule(name, *, guard: bool = True, candidates: int = 360, refine: bool = True) -> Rule:
+    """``"lookahead-d"`` -> Rule; a Rule passes through unchanged."""
+    if isinstance(name, Rule):
+        return name
+    return Rule(name, guard=guard, candidates=candidates, refine=refine)
+
+
+@dataclass(frozen=True, eq=False)
+class Knowledge:
+    """What one vehicle knows when it chooses alpha_{k+1} (world frame, m, rad).
+
+    positions (K, 2), azimuths (K,): every vehicle's bearings so far (believed positions,
+    world azimuths); current (2,): this vehicle's believed position; heading: its believed
+    heading; source (2,): the estimate, or None; joint_cov: (4, 4) covariance of
+    (u_K, s) of this vehicle, or None; own_position (2,) / own_azimuth: this vehicle's latest
+    bearing, None before it has one; first_azimuth: its first bearing (baselines);
+    step_index: its steps so far; pending (P, 2): the other vehicles' targets not yet
+    measured; step, motion, bearing_std (rad), model_sigma (m): the mission model;
+    reference_range: the circle baseline's radius, m (None: the range to the estimate).
+    """
+
+    positions: np.ndarray
+    azimuths: np.ndarray
+    current: np.ndarray
+    heading: float
+    source: np.ndarray | None
+    joint_cov: np.ndarray | None
+    own_position: np.ndarray | None
+    own_azimuth: float | None
+    first_azimuth: float | None
+    step_index: int
+    step: float
+    motion: MotionNoise = field(default_factory=MotionNoise)
+    bearing_std: float = math.radians(10.0) / math.sqrt(3.0)
+    model_sigma: float = 0.0
+    pending: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    reference_range: float | None = None
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A chosen heading (rad, world, wrapped to (-pi, pi]), the score of the criterion used
+    (nan for baselines and fallbacks), the criterion actually used ("" for baselines), and
+    how it was chosen: "plan", "warmup" (the guard's warm-up criterion), "fallback-heading",
+    "fallback-perpendicular", "fallback-identification" or "baseline"."""
+
+    heading: float
+    score: float
+    used: str
+    mode: str
+
+
+def usable_estimate(know: Knowledge) -> bool:
+    """An estimate exists, is finite, lies ahead of the vehicle's latest bearing (not
+    behind it) and off the vehicle's current position."""
+    s = know.source
+    if s is None or know.own_azimuth is None or not np.all(np.isfinite(s)) or know.positions.shape[0] < 2:
+        return False
+    d = s - know.own_position
+    m = float(know.own_azimuth)
+    return float(d[0] * math.cos(m) + d[1] * math.sin(m)) > 0.0 and float(np.hypot(*(s - know.current))) > 0.0
+
+
+def predicted_update(joint: np.ndarray, source: np.ndarray, at: np.ndarray, sigma: float) -> np.ndarray:
+    """(u_K, s) covariance after another vehicle's predicted bearing of the source from ``at``
+    (its own position uncertainty is not in ``joint``; first-order Kalman update on s)."""
+    g = azimuth_gradient(source, at)
+    h = np.zeros(4)
+    h[2:] = g
+    s = float(h @ joint @ h) + sigma**2
+    k = joint @ h / s
+    out = joint - np.outer(k, h @ joint)
+    return 0.5 * (out + out.T)
+
+
+def _wrapped(a: float) -> float:
+    """``a`` wrapped to (-pi, pi], exact for angles already inside (math.remainder)."""
+    w = math.remainder(float(a), 2.0 * math.pi)
+    return math.pi if w == -math.pi else w
+
+
+def _baseline(know: Knowledge, rule: Rule, rng: np.random.Generator | None) -> Decision:
+    if rule.name == "random":
+        if rng is None:
+            raise InputError("the random rule needs a numpy Generator")
+        return Decision(float(rng.uniform(-math.pi, math.pi)), math.nan, "", "baseline")
+    if know.first_azimuth is None:
+        return Decision(_wrapped(know.heading), math.nan, "", "fallback-heading")
+    start = know.first_azimuth - math.pi / 2
+    if rule.name == "straight":
+        return Decision(_wrapped(start), math.nan, "", "baseline")
+    radius = know.reference_range
+    if radius is None and know.source is not None and np.all(np.isfinite(know.source)):
+        radius = float(np.hypot(*(know.source - know.current)))
+    rate = know.step / radius if radius else 0.0
+    return Decision(_wrapped(start + know.step_index * rate), math.nan, "", "baseline")
+
+
+def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | None = None) -> Decision:
+    """alpha_{k+1} (rad, world) for ``know`` under ``rule`` (module docstring, steps 1-4).
+
+    ``rng``: the caller's generator, used only by the random baseline. Pure: the same
+    knowledge and rule give the same decision bit for bit.
+    """
+    rule = parse_rule(rule)
+    if rule.family == "baseline":
+        return _baseline(know, rule, rng)
+    if know.own_azimuth is None:
+        return Decision(_wrapped(know.heading), math.nan, FALLBACK, "fallback-heading")
+    if not usable_estimate(know):
+        return Decision(_wrapped(know.own_azimuth - math.pi / 2), math.nan, FALLBACK, "fallback-perpendicular")
+    crit, mode = rule.criterion, "plan"
+    guarded = rule.guard and rule.family != "identification"
+    joint = know.joint_cov if rule.needs_joint else None
+    horizon = rule.horizon
+    if rule.needs_joint and joint is None:
+        crit, guarded, horizon, mode = parse_criterion(FALLBACK), False, 1, "fallback-identification"
+    source = np.asarray(know.source, dtype=float)
+    positions, azimuths = know.positions, know.azimuths
+    pending = np.asarray(know.pending, dtype=float).reshape(-1, 2)
+    if len(pending):
+        positions = np.vstack([positions, pending])
+        azimuths = np.append(azimuths, azimuth(source, pending))
+        if joint is not None:
+            for tgt in pending:
+                joint = predicted_update(joint, source, tgt, know.bearing_std)
+    state = PlannerState(positions, azimuths, source, know.current, know.step, know.motion, know.bearing_std,
+                         know.model_sigma, joint)
+    res = plan_heading(state, crit, candidates=rule.candidates, refine=rule.refine,
+                       guard=TrapGuard() if guarded else TrapGuard.off(), horizon=horizon)
+    if mode == "plan" and res.criterion.key != crit.key:
+        mode = "warmup"
+    return Decision(float(res.heading), float(res.score), res.criterion.key, mode)
+
+
+def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, step: float, motion: MotionNoise,
+                             bearing_std: float, model_sigma: float = 0.0, pending=(),
+                             reference_range: float | None = None) -> Knowledge:
+    """What ``vehicle`` knows, read off an estimator (graphs.estimator) the one way the
+    service and the comparison both use: its bearing arrays, its latest pose estimate, the
+    source estimate of ``snapshot`` (the estimator's last EstimateSnapshot, or None), the
+    (u_K, s) joint covariance when the rule needs it, and the vehicle's own first and
+    latest bearings. ``pending``: the other vehicles' targets (P, 2) not yet measured."""
+    rule = parse_rule(rule)
+    positions, azimuths = est.bearing_arrays()
+    pose = est.pose(vehicle)
+    rows = est.bearings.array
+    mine = np.flatnonzero(rows[:, 0] == vehicle)
+    own_pos = own_az = first_az = None
+    if mine.size:
+        own_pos, own_az = positions[int(mine[-1])].copy(), float(azimuths[int(mine[-1])])
+        first_az = float(azimuths[int(mine[0])])
+    source = None if snapshot is None or snapshot.source is None else np.asarray(snapshot.source, dtype=float)
+    joint = est.joint_covariance(vehicle) if rule.needs_joint and source is not None else None
+    return Knowledge(positions=positions, azimuths=azimuths, current=np.asarray(pose[:2], dtype=float),
+                     heading=float(pose[2]), source=source, joint_cov=joint, own_position=own_pos,
+                     own_azimuth=own_az, first_azimuth=first_az, step_index=len(est.tracks[vehicle].steps),
+                     step=float(step), motion=motion, bearing_std=float(bearing_std), model_sigma=float(model_sigma),
+                     pending=np.asarray(pending, dtype=float).reshape(-1, 2), reference_range=reference_range)

@@ -1,0 +1,278 @@
+"""The one decision rule (graphs.policy): names, the rule's steps, and the service and the
+comparison choosing the same heading from the same knowledge."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from robustloc.bridges.messages import Bearing
+from robustloc.errors import ConfigError, InputError
+from robustloc.graphs.estimator import EstimatorConfig, GraphEstimator
+from robustloc.graphs.models import MotionNoise, azimuth
+from robustloc.graphs.policy import (
+    BASELINES,
+    LOOKAHEAD_HORIZON,
+    RULES,
+    Knowledge,
+    canonical_rule_name,
+    knowledge_from_estimator,
+    next_heading,
+    parse_rule,
+    predicted_update,
+)
+from robustloc.service.config import ServiceConfig
+from robustloc.service.core import ServiceCore, replay_events
+from robustloc.service.journal import Journal
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.strategies import parse_strategies
+
+PAPER = PRESETS["paper-2016"]
+
+
+# --- names ------------------------------------------------------------------------------
+
+def test_one_naming_scheme_everywhere():
+    assert canonical_rule_name("Lookahead-O1") == "lookahead-d"
+    assert parse_rule("lookahead-e").horizon == LOOKAHEAD_HORIZON
+    assert parse_rule("posterior-e").horizon == 1
+    assert parse_rule("lookahead-a").criterion.key == "posterior-a"
+    assert parse_rule("straight").criterion is None
+    # the comparison, the service's config (and so serve/demo --criterion and the
+    # service/config queryable, which validate through it) accept the same names
+    for name in RULES:
+        assert parse_strategies(name) == (name,)
+        assert ServiceConfig(criterion=name).criterion == name
+    assert ServiceConfig(criterion="lookahead-o1").criterion == "lookahead-d"
+    for bad in ("lookahead", "posterior-x", "greedy-d", "", "d"):
+        with pytest.raises(InputError):
+            canonical_rule_name(bad)
+        with pytest.raises(ConfigError):
+            ServiceConfig(criterion=bad)
+        if bad:
+            with pytest.raises(ConfigError):
+                parse_strategies(bad)
+
+
+# --- the rule's steps ---------------------------------------------------------------------
+
+def _know(**kw) -> Knowledge:
+    base = dict(positions=np.array([[0.0, 0.0], [0.01, 0.0]]), azimuths=np.array([1.5, 1.52]),
+                current=np.array([0.01, 0.0]), heading=0.3, source=np.array([0.0, 1.0]), joint_cov=None,
+                own_position=np.array([0.01, 0.0]), own_azimuth=1.52, first_azimuth=1.5, step_index=1,
+                step=0.01, motion=MotionNoise(), bearing_std=PAPER.bearing_std)
+    base.update(kw)
+    return Knowledge(**base)
+
+
+def test_fallbacks_before_an_estimate_is_usable():
+    # no bearing of its own yet: keep the heading
+    d = next_heading(_know(own_position=None, own_azimuth=None, first_azimuth=None), "posterior-d")
+    assert (d.heading, d.mode) == (0.3, "fallback-heading")
+    # an estimate behind the latest bearing: perpendicular to it, clockwise (m - pi/2)
+    d = next_heading(_know(source=np.array([0.0, -1.0])), "uncertainty-d")
+    assert d.mode == "fallback-perpendicular" and d.heading == pytest.approx(1.52 - math.pi / 2)
+    d = next_heading(_know(source=None), "identification-d")
+    assert d.mode == "fallback-perpendicular"
+    # posterior family without a joint covariance: identification-d, unguarded
+    d = next_heading(_know(), "lookahead-d")
+    assert d.mode == "fallback-identification" and d.used == "identification-d"
+    plain = next_heading(_know(), parse_rule("identification-d", guard=False))
+    assert d.heading == plain.heading
+
+
+def test_identification_is_never_guarded_and_the_guard_binds_the_others():
+    k = _know()
+    assert next_heading(k, parse_rule("identification-d", guard=True)) == \
+        next_heading(k, parse_rule("identification-d", guard=False))
+    joint = np.diag([1e-8, 1e-8, 0.04, 0.04])
+    k = _know(joint_cov=joint)
+    guarded = next_heading(k, parse_rule("posterior-d", guard=True))
+    assert guarded.mode == "warmup"       # 2 bearings < the guard's warm-up
+    assert next_heading(k, parse_rule("posterior-d", guard=False)).mode == "plan"
+
+
+def test_baselines():
+    rng = np.random.default_rng(3)
+    k = _know(step_index=5, reference_range=2.0)
+    assert next_heading(k, "straight").heading == pytest.approx(1.5 - math.pi / 2)
+    assert next_heading(k, "circle").heading == pytest.approx(1.5 - math.pi / 2 + 5 * 0.01 / 2.0)
+    # no oracle radius: the range to the estimate
+    r = math.hypot(0.01, 1.0)
+    assert next_heading(_know(step_index=5), "circle").heading == pytest.approx(1.5 - math.pi / 2 + 5 * 0.01 / r)
+    a, b = next_heading(k, "random", rng), next_heading(k, "random", rng)
+    assert a.heading != b.heading and -math.pi <= a.heading <= math.pi
+    with pytest.raises(InputError):
+        next_heading(k, "random")
+    assert set(BASELINES) <= set(RULES)
+
+
+def test_pending_moves_are_predicted_bearings():
+    joint = np.diag([1e-6, 1e-6, 0.01, 0.02]) + 0.001
+    src, at = np.array([0.2, 1.0]), np.array([0.5, 0.1])
+    out = predicted_update(joint, src, at, 0.1)
+    # information form: Sigma_s^-1 grows by g g^T / sigma^2 (positions untouched by h)
+    g = np.array([-(src - at)[1], (src - at)[0]]) / np.sum((src - at) ** 2)
+    h = np.r_[0.0, 0.0, g]
+    ref = np.linalg.inv(np.linalg.inv(joint) + np.outer(h, h) / 0.01)
+    assert np.allclose(out, ref, atol=1e-12)
+    k0 = _know(joint_cov=joint, positions=np.zeros((12, 2)) + np.arange(12)[:, None] * [0.01, 0.0],
+               azimuths=np.linspace(1.5, 1.6, 12), current=np.array([0.11, 0.0]), own_position=np.array([0.11, 0.0]),
+               own_azimuth=1.6)
+    k1 = _know(**{**k0.__dict__, "pending": np.array([[0.3, 0.5]])})
+    assert next_heading(k0, "posterior-d").score != next_heading(k1, "posterior-d").score
+
+
+# --- the service's worker and the comparison choose the same heading ---------------------
+
+class Outputs:
+    def __init__(self) -> None:
+        self.targets: list = []
+
+    def publish(self, topic: str, payload: bytes) -> None:
+        pass
+
+    def send(self, vehicle: int, msg) -> None:
+        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+            self.targets.append((vehicle, float(msg.x), float(msg.y)))
+
+    def commands_sent(self) -> None:
+        pass
+
+
+def _mav(v: int):
+    return M.MAVLink(None, srcSystem=v, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
+
+
+def _wire(mav, msg):
+    """``msg`` as the service gets it: packed by pymavlink's codec and parsed back."""
+    return mav.decode(bytearray(msg.pack(mav)))
+
+
+def _comparison_heading(events, config: ServiceConfig, vehicle: int, rule: str, pending):
+    """The heading the comparison's runner records for this knowledge: its estimator on
+    the same data (the journal), knowledge_from_estimator and next_heading."""
+    est, snaps = replay_events(events, config)
+    sc = config.scenario_obj()
+    know = knowledge_from_estimator(est, snaps[-1] if snaps else None, vehicle, rule, step=sc.step,
+                                    motion=sc.motion_noise, bearing_std=sc.bearing_std, model_sigma=sc.model_sigma,
+                                    pending=pending)
+    return next_heading(know, parse_rule(rule, guard=config.guard, candidates=config.candidates,
+                                         refine=config.refine))
+
+
+MODES: set = set()
+
+
+@pytest.mark.parametrize("mission", range(len(RULES) - 1))
+def test_service_sends_the_heading_the_comparison_records(tmp_path, mission):
+    """15 knowledge states per mission, one mission per rule but random (one to three
+    vehicles, random geometry, before and after the source exists): each target the
+    service's worker sends points along the heading the comparison's rule takes on the
+    same knowledge."""
+    rng = np.random.default_rng(1000 + mission)
+    rule = [r for r in RULES if r != "random"][mission]
+    n_veh = 1 + mission % 3
+    vehicles = tuple(range(1, n_veh + 1))
+    config = ServiceConfig(vehicles=vehicles, journal=str(tmp_path / "j.db"), criterion=rule, candidates=72,
+                           max_steps=0, lag=10, guard=bool(mission % 4 != 3))
+    src = rng.uniform(-1.5, 1.5, 2)
+    now = [100.0]
+    out = Outputs()
+    journal = Journal(config.journal)
+    core = ServiceCore(config, journal, out, clock=lambda: now[0])
+    mavs = {v: _mav(v) for v in vehicles}
+    t = {v: 0.1 for v in vehicles}
+    pos = {v: rng.uniform(-0.05, 0.05, 2) for v in vehicles}
+
+    def telemetry(v):
+        core.handle_mavlink(v, _wire(mavs[v], mavs[v].local_position_ned_encode(
+            int(round(t[v] * 1000)), pos[v][0], pos[v][1], 0, 0, 0, 0)), now[0])
+
+    def bearing(v):
+        m = azimuth(src, pos[v]) + rng.normal(0.0, PAPER.bearing_std)
+        core.handle_bearing_payload(v, Bearing(vehicle=v, time=t[v], azimuth=float(math.remainder(m, 2 * math.pi)),
+                                               frame="world", sigma=PAPER.bearing_std).to_bytes(), now[0])
+
+    try:
+        for v in vehicles:
+            hb = mavs[v].heartbeat_encode(M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                          M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_SAFETY_ARMED, 15, 4)
+            core.handle_mavlink(v, _wire(mavs[v], hb), now[0])
+            telemetry(v)
+            bearing(v)
+        checked = 0
+        while checked < 15:
+            before = len(out.targets)
+            moving = {o: core.vehicles[o].target for o in vehicles
+                      if core.vehicles[o].target is not None and core.vehicles[o].phase in ("moving", "awaiting-bearing")}
+            core.flush(now[0])
+            events = list(journal.events())
+            for vehicle, x, y in out.targets[before:]:
+                # the target is one step from the telemetry the plan was made from
+                current = core.vehicles[vehicle].telemetry[-1][1:]
+                pending = [moving[o] for o in vehicles if o != vehicle and o in moving]
+                sent = math.atan2(y - current[1], x - current[0])
+                expected = _comparison_heading(events, config, vehicle, rule, pending)
+                assert abs(math.remainder(sent - expected.heading, 2 * math.pi)) < 1e-9, (rule, vehicle, checked)
+                MODES.add(expected.mode)
+                moving[vehicle] = (x, y)
+                checked += 1
+            # one vehicle arrives (telemetry at its target) and takes its bearing
+            v = int(rng.choice([o for o in vehicles if core.vehicles[o].target is not None]))
+            pos[v] = np.array(core.vehicles[v].target) + rng.normal(0.0, 1e-4, 2)
+            t[v] = round(t[v] + 0.1, 3)
+            now[0] += 0.01
+            telemetry(v)
+            bearing(v)
+    finally:
+        journal.close()
+
+
+def test_the_states_covered_every_step_of_the_rule():
+    """Runs after the missions above (file order): their states reached every mode."""
+    if len(MODES) == 0:
+        pytest.skip("run with the missions above")
+    assert {"plan", "warmup", "fallback-perpendicular", "fallback-identification", "baseline"} <= MODES
+
+
+# --- a lockstep SITL mission through the service against the comparison's run -----------
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rule", ["posterior-d", "identification-d"])
+def test_lockstep_mission_through_the_service_matches_the_comparison_run(tmp_path, rule):
+    """The service driving the SITL rover seeded [seed, run] over real Zenoh and MAVLink,
+    and the comparison's run `run` of the same scenario and seed: the same headings step
+    by step and the same final estimate. They differ only by the float32 of MAVLink's
+    positions (telemetry and targets), which enters the rover's odometry."""
+    from conftest import open_zenoh_pair
+    from robustloc.service.daemon import Service
+    from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
+    from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+
+    steps, seed, run = 40, 7, 3
+    config = ServiceConfig(vehicles=(1,), max_steps=steps, criterion=rule, journal=str(tmp_path / "j.db"),
+                           lag=EstimatorConfig().lag)
+    pair = open_zenoh_pair()
+    try:
+        sim = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=(seed, run), lockstep=True), session=pair.b)
+        with Service(config, session=pair.a) as svc:
+            with sim:
+                assert svc.wait(timeout=180), "mission did not complete"
+            state = svc.core.state()
+    finally:
+        pair.b.close()
+        pair.a.close()
+    with Journal(config.journal) as j:
+        served = [e.payload["heading"] for e in j.events(("plan",))]
+    ref = simulate_run(RunSpec(PAPER, rule, "graph", run, seed, steps))
+    compared = [row[COLUMNS.index("heading")] for row in ref.rows]
+    assert len(served) == len(compared) == steps
+    diff = [abs(math.remainder(a - b, 2 * math.pi)) for a, b in zip(served, compared)]
+    assert max(diff) < 1e-4, (max(diff), int(np.argmax(diff)))
+    last = ref.rows[-1]
+    est = np.array([last[COLUMNS.index("est_x")], last[COLUMNS.index("est_y")]])
+    assert math.dist(state["estimate"]["source"], est) < 1e-3
