@@ -24,7 +24,7 @@ from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.graphs.estimator import EstimatorConfig
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
-from robustloc.service.demo import free_tcp_port
+from robustloc.demo import free_tcp_port
 from robustloc.service.journal import Journal
 from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
 from robustloc.sim.scenarios import load_scenario

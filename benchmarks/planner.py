@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from pathlib import Path
 import time
 
 import numpy as np
@@ -29,8 +30,10 @@ from robustloc.graphs.planner import (
     candidate_headings,
     candidate_scores,
     plan_heading,
-    reference_scores,
 )
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from planner_reference import reference_scores  # noqa: E402  (the tests' slow reference path)
 from robustloc.sim.scenarios import Scenario, load_scenario
 
 

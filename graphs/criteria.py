@@ -418,3 +418,58 @@ def uncertainty_parts(source, positions, azimuths, step_covs, bearing_std: float
     b = np.sum(cross + np.swapaxes(cross, 1, 2) + w_kk[:, None, None] * (j[:, :, None] * j[:, None, :]), axis=0)
     return UncertaintyParts(normal=j.T @ j, b=b, t=t_cum[-1], s_last=cum[-1])
 
+
+# ----------------------------------------------------------------------------------------------
+# 2x2 closed forms on arrays of (a, b, c) = [[a, b], [b, c]] (the planner's fast paths)
+# ----------------------------------------------------------------------------------------------
+
+def eig2x2(a, b, c):
+    """(lambda_max, lambda_min, det, trace) of symmetric 2x2 arrays."""
+    tr = a + c
+    det = a * c - b * b
+    half = 0.5 * (a - c)
+    lam_max = 0.5 * tr + np.sqrt(half * half + b * b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam_min = np.where(lam_max > 0, det / lam_max, 0.0)
+    return lam_max, lam_min, det, tr
+
+
+def root_det2x2(a, b, c, det=None):
+    """The "d" criterion of [[a, b], [b, c]]: det^(1/4) (clipped at 0)."""
+    return np.sqrt(np.sqrt(np.maximum(a * c - b * b if det is None else det, 0.0)))
+
+
+def check_criterion_names(names) -> tuple[str, ...]:
+    names = tuple(names)
+    if not names or any(n not in NAMES for n in names):
+        raise InputError(f"criterion names must be some of {NAMES}, got {names!r}")
+    return names
+
+
+def information_criteria_2x2(a, b, c, names=NAMES) -> dict[str, np.ndarray]:
+    """Criteria ``names`` of J with J^T J = [[a, b], [b, c]] (identification sense).
+    "d" alone needs only the determinant (the planner asks for one criterion)."""
+    if names == ("d",):
+        return {"d": root_det2x2(a, b, c)}
+    lam_max, lam_min, det, tr = eig2x2(a, b, c)
+    lam_min = np.maximum(lam_min, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = {"d": root_det2x2(a, b, c, det), "cond": np.sqrt(lam_min / lam_max),
+               "e": np.sqrt(lam_min), "a": np.where(det > 0, tr / det, np.inf)}
+    return {n: out[n] for n in names}
+
+
+def covariance_criteria_2x2(a, b, c, names=NAMES) -> dict[str, np.ndarray]:
+    """Criteria ``names`` of a covariance [[a, b], [b, c]] (uncertainty / posterior sense).
+    "d" and "a" alone need no eigenvalues."""
+    if names == ("d",):
+        return {"d": root_det2x2(a, b, c)}
+    if names == ("a",):
+        return {"a": a + c}
+    lam_max, lam_min, det, tr = eig2x2(a, b, c)
+    lam_min = np.maximum(lam_min, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = {"d": root_det2x2(a, b, c, det),
+               "cond": np.where(lam_max > 0, np.sqrt(lam_min / lam_max), 0.0),
+               "e": np.sqrt(lam_max), "a": tr}
+    return {n: out[n] for n in names}

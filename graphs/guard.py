@@ -29,6 +29,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from robustloc.graphs.criteria import parse_criterion
 
 from robustloc.errors import InputError
 
@@ -55,8 +56,6 @@ class TrapGuard:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not 0.0 <= v <= upper:
                 raise InputError(f"TrapGuard.{name} must be a finite number in [0, {upper}], got {v!r}")
-        # imported here to avoid a cycle (criteria <- guard <- planner)
-        from robustloc.graphs.criteria import parse_criterion
         if parse_criterion(self.warmup_criterion).family != "identification":
             raise InputError("TrapGuard.warmup_criterion must be an identification criterion")
 

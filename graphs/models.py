@@ -20,9 +20,10 @@ SQRT3 = math.sqrt(3.0)
 
 
 def wrap_angle(angle):
-    """Wrap to (-pi, pi]; works on floats and arrays."""
+    """Wrap to (-pi, pi]; floats and arrays. An angle already inside is returned
+    unchanged, bit for bit (the subtraction from pi would cost it an ulp)."""
     a = np.asarray(angle, dtype=float)
-    w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    w = np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
     return float(w) if w.ndim == 0 else w
 
 
@@ -110,6 +111,15 @@ class MotionNoise:
     def heading_std(self) -> float:
         return uniform_std(self.heading_bound)
 
+    def step_covariance_terms(self, cos_a, sin_a, step_length):
+        """Entries (q11, q12, q22) of :meth:`step_covariance` from cos/sin of the heading
+        (arrays broadcast): ``var_r c^2 + var_t s^2``, ``(var_r - var_t) c s``,
+        ``var_r s^2 + var_t c^2`` with ``var_r = (r sigma_rel)^2``, ``var_t = (r sigma_a)^2``."""
+        var_r = (step_length * self.step_rel_std) ** 2
+        var_t = (step_length * self.heading_std) ** 2   # transverse: r^2 sigma_a^2
+        cc, ss, cs = cos_a * cos_a, sin_a * sin_a, cos_a * sin_a
+        return var_r * cc + var_t * ss, (var_r - var_t) * cs, var_r * ss + var_t * cc
+
     def step_covariance(self, heading, step_length):
         """World-frame covariance ``Q`` of one displacement ``r (cos a, sin a)``.
 
@@ -118,13 +128,11 @@ class MotionNoise:
         """
         a = np.asarray(heading, dtype=float)
         r = np.asarray(step_length, dtype=float) * np.ones_like(a)
-        c, s = np.cos(a), np.sin(a)
-        var_r = (r * self.step_rel_std) ** 2
-        var_t = (r * self.heading_std) ** 2  # transverse: r^2 sigma_a^2
+        q11, q12, q22 = self.step_covariance_terms(np.cos(a), np.sin(a), r)
         q = np.empty(a.shape + (2, 2))
-        q[..., 0, 0] = var_r * c * c + var_t * s * s
-        q[..., 1, 1] = var_r * s * s + var_t * c * c
-        q[..., 0, 1] = q[..., 1, 0] = (var_r - var_t) * c * s
+        q[..., 0, 0] = q11
+        q[..., 1, 1] = q22
+        q[..., 0, 1] = q[..., 1, 0] = q12
         return q
 
     def sample(self, rng: np.random.Generator, heading: float, step_length: float) -> tuple[float, float]:

@@ -18,8 +18,8 @@ one vectorised numpy expression of plain float arrays:
   ``h = [-g, g]``, g = azimuth_gradient(s_hat, u_{K+1}); ``S = h P^- h^T + sigma_m^2``;
   ``c = (P^- h^T)_s``; ``Sigma+ = Sigma - c c^T / S``.
 
-Reference path (:func:`reference_scores`): rebuild J_x / U / the information matrix per
-candidate and use SVD / pinv / inverses. Tests prove the two agree.
+Reference path (``tests/planner_reference.py``): rebuild J_x / U / the information matrix
+per candidate and use SVD / pinv / inverses. Tests prove the two agree.
 """
 
 from __future__ import annotations
@@ -33,19 +33,19 @@ import numpy as np
 from robustloc.errors import InputError
 from robustloc.graphs.criteria import (
     FAMILIES,
+    NAMES,
+    check_criterion_names,
+    covariance_criteria_2x2,
+    information_criteria_2x2,
     Criterion,
     UncertaintyParts,
     angular_spread,
-    covariance_criteria,
     parse_criterion,
-    singular_value_criteria,
     step_covariances,
-    uncertainty_matrix,
     uncertainty_parts,
-    covariance_factor_criteria,
 )
 from robustloc.graphs.guard import TrapGuard
-from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, identification_row
+from robustloc.graphs.models import MotionNoise, identification_row, wrap_angle
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -167,78 +167,10 @@ def candidate_headings(n: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# 2x2 closed forms on arrays of (a, b, c) = [[a, b], [b, c]]
-# ----------------------------------------------------------------------------------------------
-
-def _eig2(a, b, c):
-    """(lambda_max, lambda_min, det, trace) of symmetric 2x2 arrays."""
-    tr = a + c
-    det = a * c - b * b
-    half = 0.5 * (a - c)
-    lam_max = 0.5 * tr + np.sqrt(half * half + b * b)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam_min = np.where(lam_max > 0, det / lam_max, 0.0)
-    return lam_max, lam_min, det, tr
-
-
-ALL_NAMES = ("d", "cond", "e", "a")
-
-
-def _root_det(a, b, c, det=None):
-    """The "d" criterion of [[a, b], [b, c]]: det^(1/4) (clipped at 0)."""
-    return np.sqrt(np.sqrt(np.maximum(a * c - b * b if det is None else det, 0.0)))
-
-
-def _check_names(names) -> tuple[str, ...]:
-    names = tuple(names)
-    if not names or any(n not in ALL_NAMES for n in names):
-        raise InputError(f"criterion names must be some of {ALL_NAMES}, got {names!r}")
-    return names
-
-
-def _information_criteria(a, b, c, names=ALL_NAMES) -> dict[str, np.ndarray]:
-    """Criteria ``names`` of J with J^T J = [[a, b], [b, c]] (identification sense).
-    "d" alone needs only the determinant (the planner asks for one criterion)."""
-    if names == ("d",):
-        return {"d": _root_det(a, b, c)}
-    lam_max, lam_min, det, tr = _eig2(a, b, c)
-    lam_min = np.maximum(lam_min, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = {"d": _root_det(a, b, c, det), "cond": np.sqrt(lam_min / lam_max),
-               "e": np.sqrt(lam_min), "a": np.where(det > 0, tr / det, np.inf)}
-    return {n: out[n] for n in names}
-
-
-def _covariance_criteria(a, b, c, names=ALL_NAMES) -> dict[str, np.ndarray]:
-    """Criteria ``names`` of a covariance [[a, b], [b, c]] (uncertainty / posterior sense).
-    "d" and "a" alone need no eigenvalues."""
-    if names == ("d",):
-        return {"d": _root_det(a, b, c)}
-    if names == ("a",):
-        return {"a": a + c}
-    lam_max, lam_min, det, tr = _eig2(a, b, c)
-    lam_min = np.maximum(lam_min, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = {"d": _root_det(a, b, c, det),
-               "cond": np.where(lam_max > 0, np.sqrt(lam_min / lam_max), 0.0),
-               "e": np.sqrt(lam_max), "a": tr}
-    return {n: out[n] for n in names}
-
-
-def _step_cov_terms(state: PlannerState, cos_a, sin_a):
-    """Q(alpha) entries (q11, q12, q22) of the next step, as in MotionNoise.step_covariance."""
-    r = state.step
-    var_r = (r * state.motion.step_rel_std) ** 2
-    var_t = (r * state.motion.heading_std) ** 2
-    cc, ss, cs = cos_a * cos_a, sin_a * sin_a, cos_a * sin_a
-    return var_r * cc + var_t * ss, (var_r - var_t) * cs, var_r * ss + var_t * cc
-
-
-# ----------------------------------------------------------------------------------------------
 # Fast path
 # ----------------------------------------------------------------------------------------------
 
-def candidate_scores(state: PlannerState, family: str, headings, names=ALL_NAMES) -> dict[str, np.ndarray]:
+def candidate_scores(state: PlannerState, family: str, headings, names=NAMES) -> dict[str, np.ndarray]:
     """Fast path: the criteria ``names`` (default all of "d", "cond", "e", "a") of ``family``
     for every heading, name -> (n,).
 
@@ -246,7 +178,7 @@ def candidate_scores(state: PlannerState, family: str, headings, names=ALL_NAMES
     """
     if family not in FAMILIES:
         raise InputError(f"unknown criterion family {family!r}")
-    names = _check_names(names)
+    names = check_criterion_names(names)
     alpha = np.asarray(headings, dtype=float)
     cos_a, sin_a = np.cos(alpha), np.sin(alpha)
     r = state.step
@@ -259,9 +191,9 @@ def candidate_scores(state: PlannerState, family: str, headings, names=ALL_NAMES
         inv_rho = 1.0 / np.sqrt(rho2)
         jx, jy = dy * inv_rho, -dx * inv_rho                 # [sin m, -cos m], m = atan2(dy, dx)
         n = state.normal
-        return _information_criteria(n[0, 0] + jx * jx, n[0, 1] + jx * jy, n[1, 1] + jy * jy, names)
+        return information_criteria_2x2(n[0, 0] + jx * jx, n[0, 1] + jx * jy, n[1, 1] + jy * jy, names)
 
-    q11, q12, q22 = _step_cov_terms(state, cos_a, sin_a)
+    q11, q12, q22 = state.motion.step_covariance_terms(cos_a, sin_a, state.step)
 
     if family == "uncertainty":
         parts = state.uncertainty
@@ -286,7 +218,7 @@ def candidate_scores(state: PlannerState, family: str, headings, names=ALL_NAMES
         m21, m22 = q * b11 + rr * b12, q * b12 + rr * b22
         with np.errstate(divide="ignore", invalid="ignore"):
             inv_det2 = 1.0 / (det * det)
-        return _covariance_criteria((m11 * p + m12 * q) * inv_det2, (m11 * q + m12 * rr) * inv_det2,
+        return covariance_criteria_2x2((m11 * p + m12 * q) * inv_det2, (m11 * q + m12 * rr) * inv_det2,
                                     (m21 * q + m22 * rr) * inv_det2, names)
 
     # posterior
@@ -298,7 +230,7 @@ def candidate_scores(state: PlannerState, family: str, headings, names=ALL_NAMES
     cx = dmat[0, 0] * gx + dmat[0, 1] * gy                   # c = (P_ss - P_su) g
     cy = dmat[1, 0] * gx + dmat[1, 1] * gy
     inv_s = 1.0 / ssum
-    return _covariance_criteria(sig[0, 0] - cx * cx * inv_s, sig[0, 1] - cx * cy * inv_s,
+    return covariance_criteria_2x2(sig[0, 0] - cx * cx * inv_s, sig[0, 1] - cx * cy * inv_s,
                                 sig[1, 1] - cy * cy * inv_s, names)
 
 
@@ -312,44 +244,6 @@ def _joint(state: PlannerState) -> dict[str, np.ndarray]:
         cache = {"e": uu - us - su + ss, "d": ss - su, "sigma": ss}
         state.__dict__["_joint_terms"] = cache            # cache only; the state stays immutable
     return cache
-
-
-# ----------------------------------------------------------------------------------------------
-# Reference path
-# ----------------------------------------------------------------------------------------------
-
-def reference_scores(state: PlannerState, family: str, headings, names=ALL_NAMES) -> dict[str, np.ndarray]:
-    """Reference path: rebuild the full matrices per candidate (SVD, pinv, inverses). Slow."""
-    if family not in FAMILIES:
-        raise InputError(f"unknown criterion family {family!r}")
-    names = _check_names(names)
-    alpha = np.asarray(headings, dtype=float).reshape(-1)
-    out = {name: np.empty(alpha.shape) for name in ("d", "cond", "e", "a")}
-    for i, a in enumerate(alpha):
-        u_next = state.current + state.step * np.array([math.cos(a), math.sin(a)])
-        m_next = azimuth(state.source, u_next)
-        if family == "identification":
-            jx = identification_row(np.append(state.azimuths, m_next))
-            crit = singular_value_criteria(jx)
-        elif family == "uncertainty":
-            q_next = state.motion.step_covariance(a, state.step)
-            qs = np.concatenate([state.step_covs, q_next[None]], axis=0)
-            umat = uncertainty_matrix(state.source, np.vstack([state.positions, u_next]),
-                                      np.append(state.azimuths, m_next), state.motion,
-                                      state.bearing_std, state.model_sigma, step_covs=qs)
-            crit = covariance_factor_criteria(umat)
-        else:
-            if state.joint_cov is None:
-                raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
-            p_pred = state.joint_cov.copy()
-            p_pred[:2, :2] += state.motion.step_covariance(a, state.step)
-            g = azimuth_gradient(state.source, u_next)
-            h = np.concatenate([-g, g])[None, :]
-            info = np.linalg.inv(p_pred) + h.T @ h / state.bearing_std ** 2
-            crit = covariance_criteria(np.linalg.inv(info)[2:, 2:])
-        for name in out:
-            out[name][i] = crit[name]
-    return {n: out[n] for n in names}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -409,13 +303,11 @@ def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
                 if criterion.better(float(fs[j]), score):
                     heading, score = float(fine[j]), float(fs[j])
             width /= 10.0
-    heading = float(math.remainder(heading, 2.0 * math.pi))
-    if heading == -math.pi:
-        heading = math.pi
+    heading = wrap_angle(heading)
     return heading, score, scores, int(np.count_nonzero(allowed)), fallback
 
 
-def lookahead_scores(state: PlannerState, headings, horizon: int, names=ALL_NAMES) -> dict[str, np.ndarray]:
+def lookahead_scores(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
     """Posterior criteria after ``horizon`` more bearings along a straight leg (fast path).
 
     For candidate alpha the robot would take bearings at ``u_K + k r (cos a, sin a)``,
@@ -426,7 +318,7 @@ def lookahead_scores(state: PlannerState, headings, horizon: int, names=ALL_NAME
     one vectorised expression; O(H) per candidate. H = 1 scores one step ahead with
     known poses (the plain posterior family also carries the pose noise).
     """
-    names = _check_names(names)
+    names = check_criterion_names(names)
     a = np.asarray(headings, dtype=float)
     k = np.arange(1, horizon + 1, dtype=float)
     px = state.current[0] + state.step * k[None, :] * np.cos(a)[:, None]
@@ -440,31 +332,16 @@ def lookahead_scores(state: PlannerState, headings, horizon: int, names=ALL_NAME
     ixy = i0[0, 1] + w * np.sum(gx * gy, axis=1)
     iyy = i0[1, 1] + w * np.sum(gy * gy, axis=1)
     det = ixx * iyy - ixy * ixy
-    return _covariance_criteria(iyy / det, -ixy / det, ixx / det, names)
+    return covariance_criteria_2x2(iyy / det, -ixy / det, ixx / det, names)
 
 
-def lookahead_scores_reference(state: PlannerState, headings, horizon: int, names=ALL_NAMES) -> dict[str, np.ndarray]:
-    """:func:`lookahead_scores` rebuilt per candidate with explicit sums and inverses (tests)."""
-    out: dict[str, list] = {n: [] for n in ("d", "cond", "e", "a")}
-    info0 = np.linalg.inv(state.joint_cov[2:, 2:])
-    for alpha in np.asarray(headings, dtype=float):
-        info = info0.copy()
-        for k in range(1, horizon + 1):
-            u = state.current + k * state.step * np.array([math.cos(alpha), math.sin(alpha)])
-            g = azimuth_gradient(state.source, u)
-            info += np.outer(g, g) / state.bearing_std**2
-        for name, v in covariance_criteria(np.linalg.inv(info)).items():
-            out[name].append(float(v))
-    return {n: np.array(out[n]) for n in names}
-
-
-def _scorer(base, horizon: int, lookahead):
+def scorer_for(base, horizon: int, lookahead):
     """The scorer for a plan: the one-step ``base`` or, for the posterior family with
     horizon > 1, the look-ahead one."""
     if horizon <= 1:
         return base
 
-    def score(state, family, headings, names=ALL_NAMES):
+    def score(state, family, headings, names=NAMES):
         if family != "posterior":
             return base(state, family, headings, names)
         return lookahead(state, headings, horizon, names)
@@ -482,18 +359,13 @@ def plan_heading(state: PlannerState, criterion="uncertainty-d", candidates: int
     ``horizon``: for the posterior family, score the source covariance after that many
     steps along each candidate heading (:func:`lookahead_scores`); 1 = greedy one step.
     """
-    return _plan(state, criterion, candidates, refine, guard, _scorer(candidate_scores, horizon, lookahead_scores),
+    return plan_with_scorer(state, criterion, candidates, refine, guard, scorer_for(candidate_scores, horizon, lookahead_scores),
                  horizon)
 
 
-def plan_heading_reference(state: PlannerState, criterion="uncertainty-d", candidates: int = 360,
-                           refine: bool = False, guard: TrapGuard | None = None, horizon: int = 1) -> PlanResult:
-    """Same as :func:`plan_heading` but scored by :func:`reference_scores` (slow, for tests)."""
-    return _plan(state, criterion, candidates, refine, guard,
-                 _scorer(reference_scores, horizon, lookahead_scores_reference), horizon)
-
-
-def _plan(state, criterion, candidates, refine, guard, scorer, horizon: int = 1) -> PlanResult:
+def plan_with_scorer(state, criterion, candidates, refine, guard, scorer, horizon: int = 1) -> PlanResult:
+    """:func:`plan_heading` with ``scorer(state, family, headings, names) -> {name: (n,)}`` in
+    place of the fast path (the tests' reference path plans through here)."""
     if not isinstance(state, PlannerState):
         raise InputError("state must be a PlannerState")
     crit = parse_criterion(criterion)

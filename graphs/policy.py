@@ -40,12 +40,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from robustloc.errors import InputError
 from robustloc.graphs.criteria import NAMES, parse_criterion
 from robustloc.graphs.guard import TrapGuard
-from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient
+from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, wrap_angle
 from robustloc.graphs.planner import PlannerState, plan_heading
+
+from robustloc.errors import InputError
 
 #: bearings scored ahead by the lookahead family (graphs.planner.lookahead_scores)
 LOOKAHEAD_HORIZON = 20
@@ -205,27 +205,21 @@ def predicted_update(joint: np.ndarray, source: np.ndarray, at: np.ndarray, sigm
     return 0.5 * (out + out.T)
 
 
-def _wrapped(a: float) -> float:
-    """``a`` wrapped to (-pi, pi], exact for angles already inside (math.remainder)."""
-    w = math.remainder(float(a), 2.0 * math.pi)
-    return math.pi if w == -math.pi else w
-
-
 def _baseline(know: Knowledge, rule: Rule, rng: np.random.Generator | None) -> Decision:
     if rule.name == "random":
         if rng is None:
             raise InputError("the random rule needs a numpy Generator")
         return Decision(float(rng.uniform(-math.pi, math.pi)), math.nan, "", "baseline")
     if know.first_azimuth is None:
-        return Decision(_wrapped(know.heading), math.nan, "", "fallback-heading")
+        return Decision(wrap_angle(know.heading), math.nan, "", "fallback-heading")
     start = know.first_azimuth - math.pi / 2
     if rule.name == "straight":
-        return Decision(_wrapped(start), math.nan, "", "baseline")
+        return Decision(wrap_angle(start), math.nan, "", "baseline")
     radius = know.reference_range
     if radius is None and know.source is not None and np.all(np.isfinite(know.source)):
         radius = float(np.hypot(*(know.source - know.current)))
     rate = know.step / radius if radius else 0.0
-    return Decision(_wrapped(start + know.step_index * rate), math.nan, "", "baseline")
+    return Decision(wrap_angle(start + know.step_index * rate), math.nan, "", "baseline")
 
 
 def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | None = None) -> Decision:
@@ -238,9 +232,9 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     if rule.family == "baseline":
         return _baseline(know, rule, rng)
     if know.own_azimuth is None:
-        return Decision(_wrapped(know.heading), math.nan, FALLBACK, "fallback-heading")
+        return Decision(wrap_angle(know.heading), math.nan, FALLBACK, "fallback-heading")
     if not usable_estimate(know):
-        return Decision(_wrapped(know.own_azimuth - math.pi / 2), math.nan, FALLBACK, "fallback-perpendicular")
+        return Decision(wrap_angle(know.own_azimuth - math.pi / 2), math.nan, FALLBACK, "fallback-perpendicular")
     crit, mode = rule.criterion, "plan"
     guarded = rule.guard and rule.family != "identification"
     joint = know.joint_cov if rule.needs_joint else None

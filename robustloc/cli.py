@@ -17,7 +17,8 @@ from robustloc.errors import RobustlocError
 
 # subcommand modules, in the order they are listed by --help
 COMMAND_MODULES = (
-    "robustloc.service.cli",   # demo, serve, replay
+    "robustloc.demo",          # demo
+    "robustloc.service.cli",   # serve, replay
     "robustloc.sim.cli",       # sim
     "robustloc.sim.compare",   # compare
     "robustloc.bridges.cli",   # bridge udp, bridge vision

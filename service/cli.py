@@ -1,4 +1,4 @@
-"""``robustloc serve``, ``robustloc replay``, ``robustloc demo``."""
+"""``robustloc serve`` and ``robustloc replay``."""
 
 from __future__ import annotations
 
@@ -7,18 +7,22 @@ import json
 import logging
 import math
 import signal
-import sys
 import threading
-import time
-from pathlib import Path
 from typing import Any
 
-from robustloc.errors import ConfigError, RobustlocError
+import numpy as np
+from robustloc.bridges.zenoh_session import add_zenoh_arguments
+from robustloc.service.config import load_config
+from robustloc.service.daemon import Service
+from robustloc.service.journal import open_existing
+from robustloc.service.recovery import journaled_estimator_config, replay_events
+
+from robustloc.errors import RobustlocError
 
 log = logging.getLogger(__name__)
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
+def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--criterion", help="decision rule, as compare --strategies: e.g. posterior-d, lookahead-d, "
                                        "uncertainty-d, identification-d, straight")
     p.add_argument("--candidates", type=int, help="candidate headings per plan (default 360)")
@@ -28,8 +32,6 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: Any) -> None:
-    from robustloc.bridges.zenoh_session import add_zenoh_arguments
-
     p = sub.add_parser("serve", help="run the estimation service (the daemon)")
     p.add_argument("--config", help="service TOML file (every key has a default; see README)")
     p.add_argument("--journal", help="SQLite journal path")
@@ -38,7 +40,7 @@ def register(sub: Any) -> None:
     p.add_argument("--scenario", help="noise-model preset or TOML (default paper-2016)")
     p.add_argument("--lag", type=int, help="fixed-lag window of the graph, updates (default 5)")
     p.add_argument("--signing-key", dest="signing_key", help="MAVLink 2 key file (mode 0600)")
-    _add_common(p)
+    add_common(p)
     add_zenoh_arguments(p)
     p.set_defaults(func=run_serve)
 
@@ -49,16 +51,6 @@ def register(sub: Any) -> None:
     r.add_argument("--json", action="store_true", help="print one JSON object per estimate")
     r.set_defaults(func=run_replay)
 
-    d = sub.add_parser("demo", help="SITL rover + service on loopback Zenoh: the paper-2016 mission")
-    d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
-    d.add_argument("--camera", action="store_true", help="bearings from the camera through the OpenCV bridge")
-    d.add_argument("--steps", type=int, default=120, help="mission steps (default 120)")
-    d.add_argument("--seed", type=int, default=1, help="SITL noise seed (default 1)")
-    d.add_argument("--scenario", default="paper-2016", help="scenario preset or TOML (default paper-2016)")
-    d.add_argument("--quiet", action="store_true", help="no progress bar")
-    d.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
-    _add_common(d)
-    d.set_defaults(func=run_demo)
 
 
 def _overrides(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, Any]:
@@ -71,8 +63,6 @@ def _overrides(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, An
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    from robustloc.service.config import load_config
-    from robustloc.service.daemon import Service
 
     over = _overrides(args, ("journal", "vehicles", "prefix", "scenario", "signing_key", "criterion",
                              "candidates", "estimator", "max_steps", "guard", "lag"))
@@ -107,9 +97,6 @@ def run_serve(args: argparse.Namespace) -> int:
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    from robustloc.service.config import load_config
-    from robustloc.service.core import journaled_estimator_config, replay_events
-    from robustloc.service.journal import open_existing
 
     config = load_config(args.config, {"journal": args.journal})
     with open_existing(args.journal) as journal:
@@ -127,7 +114,6 @@ def run_replay(args: argparse.Namespace) -> int:
             continue
         sig = None
         if s.source_cov is not None:
-            import numpy as np
             sig = math.sqrt(max(float(np.linalg.eigvalsh(s.source_cov)[-1]), 0.0))
         if args.json:
             print(json.dumps({"update": s.step, "bearings": s.bearings, "observable": s.observable,
@@ -138,16 +124,3 @@ def run_replay(args: argparse.Namespace) -> int:
             print(f"{s.step:>6} {s.bearings:>8} {src[0]:>10} {src[1]:>10} "
                   f"{'-' if sig is None else f'{sig:.5f}':>10}  {'observable' if s.observable else s.reason}")
     return 0
-
-
-def run_demo(args: argparse.Namespace) -> int:
-    from robustloc.service.demo import DemoOptions, run_demo_mission
-
-    opts = DemoOptions(out=Path(args.out), camera=args.camera, steps=args.steps, seed=args.seed,
-                       scenario=args.scenario, criterion=args.criterion or "posterior-d",
-                       candidates=args.candidates or 360, estimator=args.estimator or "graph",
-                       guard=True if args.guard is None else args.guard, quiet=args.quiet,
-                       timeout=args.timeout)
-    result = run_demo_mission(opts)
-    print(result.table())
-    return 0 if result.completed else 1

@@ -28,7 +28,11 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from robustloc.graphs.mission import MissionModel
+from robustloc.graphs.policy import canonical_rule_name
+
 from robustloc.errors import ConfigError, InputError
+from robustloc.scenario_files import load_mission
 
 log = logging.getLogger(__name__)
 
@@ -78,9 +82,10 @@ class ServiceConfig:
         _validate(self)
 
     # -- derived -------------------------------------------------------------------------
-    def scenario_obj(self):
-        from robustloc.sim.scenarios import load_scenario  # scenario presets live in sim/
-        return load_scenario(self.scenario)
+    def mission(self) -> MissionModel:
+        """The mission model named by ``scenario``: a preset or a scenario TOML file, whose
+        truth keys (source, start, ...) are never read."""
+        return load_mission(self.scenario)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -137,8 +142,6 @@ def _coerce(name: str, value: Any) -> Any:
 
 
 def _validate(c: ServiceConfig) -> None:
-    from robustloc.graphs.policy import canonical_rule_name
-
     for f in fields(c):
         if f.name != "warnings":
             _coerce(f.name, getattr(c, f.name))

@@ -31,15 +31,15 @@ from typing import Any
 
 import zenoh
 import zenoh.ext
-
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import SigningConfig, load_key
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
-from robustloc.errors import RobustlocError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.journal import Journal, JournalError
+
+from robustloc.errors import RobustlocError
 
 log = logging.getLogger(__name__)
 

@@ -3,7 +3,7 @@
 SQLite in WAL mode with ``synchronous=FULL``: an ``append`` returns only once the row
 is durable, and the service appends *before* it acts on the event, so a crash at any
 point loses nothing that was accepted. On start the service replays the journal to
-rebuild the graph (:func:`robustloc.service.core.replay_events`).
+rebuild the graph (:func:`robustloc.service.recovery.replay_events`).
 
 Table ``events(seq INTEGER PRIMARY KEY, kind TEXT, vehicle INTEGER, payload TEXT (JSON),
 wall REAL)``; kinds: ``config``, ``vehicle``, ``odometry``, ``bearing``, ``update`` (the estimator
@@ -39,8 +39,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHEMA, frame, write_all
+
+from robustloc.errors import ConfigError, RobustlocError
 
 __all__ = ["KINDS", "SCHEMA", "INSERT", "ONE_STATEMENT", "Journal", "JournalError", "JournalEvent", "Durable",
            "open_existing"]

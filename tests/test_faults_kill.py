@@ -30,7 +30,7 @@ import numpy as np
 from conftest import free_port, wait_until, zenoh_config
 from robustloc.bridges import keys
 from robustloc.service.config import ServiceConfig
-from robustloc.service.core import replay_events
+from robustloc.service.recovery import replay_events
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.vehicle import SitlConfig, SitlVehicle

@@ -17,7 +17,8 @@ from conftest import wait_until
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
-from robustloc.service.core import REBOOT_CONFIRM, ServiceCore
+from robustloc.service.core import ServiceCore
+from robustloc.service.vehicles import REBOOT_CONFIRM
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 from robustloc.sim.vehicle import GUIDED

@@ -32,7 +32,8 @@ from robustloc.bridges.messages import Bearing
 from robustloc.errors import InputError
 from robustloc.graphs.criteria import parse_criterion
 from robustloc.service.config import RUNTIME_KEYS, ServiceConfig
-from robustloc.service.core import FUTURE_TOLERANCE, MAX_PAYLOAD, ServiceCore
+from robustloc.service.core import ServiceCore
+from robustloc.service.intake import FUTURE_TOLERANCE, MAX_PAYLOAD
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 

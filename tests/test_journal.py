@@ -24,7 +24,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
 from conftest import open_zenoh_pair, wait_until
-from robustloc.service.core import ServiceCore, journaled_estimator_config, replay_events
+from robustloc.service.core import ServiceCore
+from robustloc.service.recovery import journaled_estimator_config, replay_events
 from robustloc.service.daemon import WATCHDOG, Service
 from robustloc.service.journal import Journal, JournalError
 from test_fuzz_service import FakeOutputs

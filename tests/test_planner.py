@@ -16,9 +16,8 @@ from robustloc.graphs.planner import (
     candidate_headings,
     candidate_scores,
     plan_heading,
-    plan_heading_reference,
-    reference_scores,
 )
+from planner_reference import lookahead_scores_reference, plan_heading_reference, reference_scores
 from robustloc.sim.scenarios import load_scenario
 
 PAPER = load_scenario("paper-2016")
@@ -264,7 +263,7 @@ def test_guard_prevents_divergence_closed_loop():
 
 @pytest.mark.parametrize("seed", range(40))
 def test_lookahead_fast_matches_reference(seed):
-    from robustloc.graphs.planner import lookahead_scores, lookahead_scores_reference
+    from robustloc.graphs.planner import lookahead_scores
     rng = np.random.default_rng(1000 + seed)
     k = int(rng.integers(2, 60))
     src = rng.uniform(-2, 2, 2)
@@ -280,14 +279,12 @@ def test_lookahead_fast_matches_reference(seed):
         assert np.allclose(fast[name], ref[name], rtol=1e-9, atol=0), name
     # and the plans agree
     p1 = plan_heading(state, "posterior-d", candidates=72, refine=False, guard=TrapGuard.off(), horizon=horizon)
-    from robustloc.graphs.planner import plan_heading_reference
     p2 = plan_heading_reference(state, "posterior-d", candidates=72, refine=False, guard=TrapGuard.off(),
                                 horizon=horizon)
     assert p1.heading == p2.heading
 
 
 def test_lookahead_choice_is_best_of_the_horizon_objective_and_bad_horizon_refused():
-    from robustloc.graphs.planner import lookahead_scores_reference
     src = np.array([0.0, 1.0])
     pos = np.array([[0.0, 0.0], [0.02, 0.0], [0.04, 0.0]])
     az = np.arctan2(src[1] - pos[:, 1], src[0] - pos[:, 0])

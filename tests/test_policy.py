@@ -25,7 +25,8 @@ from robustloc.graphs.policy import (
     predicted_update,
 )
 from robustloc.service.config import ServiceConfig
-from robustloc.service.core import ServiceCore, replay_events
+from robustloc.service.core import ServiceCore
+from robustloc.service.recovery import replay_events
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.strategies import parse_strategies
@@ -156,7 +157,7 @@ def _comparison_heading(events, config: ServiceConfig, vehicle: int, rule: str, 
     """The heading the comparison's runner records for this knowledge: its estimator on
     the same data (the journal), knowledge_from_estimator and next_heading."""
     est, snaps = replay_events(events, config)
-    sc = config.scenario_obj()
+    sc = config.mission()
     know = knowledge_from_estimator(est, snaps[-1] if snaps else None, vehicle, rule, step=sc.step,
                                     motion=sc.motion_noise, bearing_std=sc.bearing_std, model_sigma=sc.model_sigma,
                                     pending=pending)

@@ -21,7 +21,7 @@ from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing, Estimate, Plan
 from robustloc.errors import ConfigError
 from robustloc.service.config import ServiceConfig, load_config
-from robustloc.service.core import replay_events
+from robustloc.service.recovery import replay_events
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import load_scenario

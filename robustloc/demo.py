@@ -1,4 +1,7 @@
-"""The one-command demo: SITL rover + service (+ vision bridge) on loopback Zenoh.
+"""``robustloc demo``: SITL rover + service (+ vision bridge) on loopback Zenoh.
+
+The composition root's demo: the one place, with the CLI, that wires the service and the
+simulator together (the service never imports sim/).
 
 Two real Zenoh sessions over ``tcp/127.0.0.1:<free port>`` (multicast scouting off): the
 service's, which listens, and the vehicle side's (SITL rover in lockstep, vision
@@ -13,6 +16,7 @@ Outputs in ``out``: ``trajectory.png``, ``result.json``
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import math
@@ -25,13 +29,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Estimate
+from robustloc.bridges.vision import VisionBridge
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
-from robustloc.errors import ConfigError, RobustlocError
+from robustloc.errors import RobustlocError
+from robustloc.service.cli import add_common
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
+from robustloc.sim.scenarios import load_scenario
+from robustloc.sim.vehicle import SitlConfig, SitlVehicle
 
 log = logging.getLogger(__name__)
 
@@ -94,9 +103,6 @@ class DemoResult:
 
 
 def run_demo_mission(opts: DemoOptions) -> DemoResult:
-    from robustloc.sim.scenarios import load_scenario
-    from robustloc.sim.vehicle import SitlConfig, SitlVehicle
-
     scenario = load_scenario(opts.scenario)
     opts.out.mkdir(parents=True, exist_ok=True)
     journal = opts.out / "journal.db"
@@ -113,7 +119,6 @@ def run_demo_mission(opts: DemoOptions) -> DemoResult:
     progress_lock = threading.Lock()
     bar = None
     if not opts.quiet:
-        from tqdm import tqdm
         bar = tqdm(total=opts.steps, desc="mission steps", unit="step", disable=not sys.stderr.isatty())
 
     t0 = time.monotonic()
@@ -143,7 +148,6 @@ def run_demo_mission(opts: DemoOptions) -> DemoResult:
                                                camera=opts.camera, goniometer=not opts.camera),
                           session=veh_session)
         if opts.camera:
-            from robustloc.bridges.vision import VisionBridge
             bridge = VisionBridge(veh_session, 1, opts.prefix)
         with Service(config, session=svc_session) as svc:
             with sim:
@@ -226,3 +230,27 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def register(sub: Any) -> None:
+    d = sub.add_parser("demo", help="SITL rover + service on loopback Zenoh: the paper-2016 mission")
+    d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    d.add_argument("--camera", action="store_true", help="bearings from the camera through the OpenCV bridge")
+    d.add_argument("--steps", type=int, default=120, help="mission steps (default 120)")
+    d.add_argument("--seed", type=int, default=1, help="SITL noise seed (default 1)")
+    d.add_argument("--scenario", default="paper-2016", help="scenario preset or TOML (default paper-2016)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+    add_common(d)
+    d.set_defaults(func=run_demo)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    opts = DemoOptions(out=Path(args.out), camera=args.camera, steps=args.steps, seed=args.seed,
+                       scenario=args.scenario, criterion=args.criterion or "posterior-d",
+                       candidates=args.candidates or 360, estimator=args.estimator or "graph",
+                       guard=True if args.guard is None else args.guard, quiet=args.quiet,
+                       timeout=args.timeout)
+    result = run_demo_mission(opts)
+    print(result.table())
+    return 0 if result.completed else 1

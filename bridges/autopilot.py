@@ -1,0 +1,126 @@
+"""Typed autopilot commands and telemetry, to and from pymavlink in one place (ArduPilot Rover).
+
+The service speaks to a vehicle in these types; :func:`encode` turns a command into the
+pymavlink message an ArduPilot Rover (or the SITL rover) obeys, and :func:`decode` turns
+the messages the service reads into telemetry values. Frames: LOCAL_NED plane, x north,
+y east, m; angles rad.
+
+Commands: :class:`SetMode` (``MAV_CMD_DO_SET_MODE`` in a COMMAND_LONG, custom mode),
+:class:`Arm` (``MAV_CMD_COMPONENT_ARM_DISARM``), :class:`GoTo`
+(``SET_POSITION_TARGET_LOCAL_NED``, type_mask 3580: position only).
+Telemetry: :class:`Heartbeat`, :class:`LocalPosition`, :class:`Attitude`,
+:class:`CommandAck`, :class:`StatusText`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+#: ArduPilot Rover custom modes (Rover/mode.h)
+MANUAL, HOLD, GUIDED = 0, 4, 15
+#: SET_POSITION_TARGET_LOCAL_NED type_mask: position only (ignore velocity, acceleration, yaw)
+POSITION_ONLY_MASK = 3580
+
+
+@dataclass(frozen=True)
+class SetMode:
+    """Enter ArduPilot custom ``mode`` (GUIDED = 15)."""
+
+    mode: int
+
+
+@dataclass(frozen=True)
+class Arm:
+    """Arm (``True``) or disarm the vehicle."""
+
+    arm: bool
+
+
+@dataclass(frozen=True)
+class GoTo:
+    """Drive to ``(x, y)`` m, LOCAL_NED; ``time_boot_ms`` stamps the target (the vehicle's clock)."""
+
+    x: float
+    y: float
+    time_boot_ms: int = 0
+
+
+Command = SetMode | Arm | GoTo
+
+
+def encode(mav: M.MAVLink, vehicle: int, cmd: Command) -> Any:
+    """The pymavlink message for ``cmd`` addressed to ``vehicle`` (component 1)."""
+    if isinstance(cmd, SetMode):
+        return mav.command_long_encode(vehicle, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                       cmd.mode, 0, 0, 0, 0, 0)
+    if isinstance(cmd, Arm):
+        return mav.command_long_encode(vehicle, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1 if cmd.arm else 0,
+                                       0, 0, 0, 0, 0, 0)
+    if isinstance(cmd, GoTo):
+        return mav.set_position_target_local_ned_encode(int(cmd.time_boot_ms) & 0xFFFFFFFF, vehicle, 1,
+                                                        M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK, cmd.x, cmd.y,
+                                                        0.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    raise TypeError(f"not an autopilot command: {cmd!r}")
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """custom_mode (ArduPilot mode number), armed, and whether it came from the autopilot
+    component (other components of the vehicle also send heartbeats)."""
+
+    custom_mode: int
+    armed: bool
+    from_autopilot: bool
+
+
+@dataclass(frozen=True)
+class LocalPosition:
+    """The vehicle's odometry belief: ``time`` s on its boot clock, ``x``, ``y`` m LOCAL_NED."""
+
+    time: float
+    x: float
+    y: float
+
+
+@dataclass(frozen=True)
+class Attitude:
+    yaw: float   # rad, from +x (north) toward +y (east)
+
+
+@dataclass(frozen=True)
+class CommandAck:
+    command: int
+    result: int
+
+    @property
+    def accepted(self) -> bool:
+        return self.result == M.MAV_RESULT_ACCEPTED
+
+
+@dataclass(frozen=True)
+class StatusText:
+    text: str
+
+
+Telemetry = Heartbeat | LocalPosition | Attitude | CommandAck | StatusText
+
+
+def decode(msg: Any) -> Telemetry | None:
+    """The telemetry value of a pymavlink message, or None for a type the service ignores."""
+    kind = msg.get_type()
+    if kind == "HEARTBEAT":
+        return Heartbeat(int(msg.custom_mode), bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED),
+                         msg.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1)
+    if kind == "LOCAL_POSITION_NED":
+        return LocalPosition(msg.time_boot_ms / 1000.0, float(msg.x), float(msg.y))
+    if kind == "ATTITUDE":
+        return Attitude(float(msg.yaw))
+    if kind == "COMMAND_ACK":
+        return CommandAck(int(msg.command), int(msg.result))
+    if kind == "STATUSTEXT":
+        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
+        return StatusText(text.rstrip("\x00"))
+    return None

@@ -1,0 +1,124 @@
+"""The mission model: what the service is configured with, never the truth (DESIGN §1.1).
+
+A :class:`MissionModel` fixes the commanded step and the error models of one experiment:
+step length (m), motion-noise bounds (paper §3.3, eq. 11), the bearing error model
+(:class:`~robustloc.graphs.models.BearingNoise`), the model discrepancy sigma_f of the
+implicit residual and the sensor frame. A simulation scenario (``sim.scenarios.Scenario``)
+is this model plus the truth (source, start) and a run length.
+
+Presets by name in :data:`MISSIONS`; :meth:`MissionModel.from_mapping` builds one from the
+keys of a scenario file (the truth keys are left to the caller), so the service and the
+simulator read the same files the same way. Pure: no file I/O here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from robustloc.graphs.models import BearingNoise, MotionNoise, uniform_std
+
+from robustloc.errors import ConfigError, InputError
+
+FRAMES = ("world", "body")
+
+
+@dataclass(frozen=True)
+class MissionModel:
+    """Step and noise models of a mission (defaults: the paper's experiment, §3.3).
+
+    ``step``: m per step; ``step_rel_bound``: relative step-length error bound;
+    ``heading_bound_deg``: heading error bound, deg; ``bearing_bound_deg``: bound of the
+    uniform bearing error, deg (every kind keeps its std, bound / sqrt(3));
+    ``bearing_noise``: "uniform" | "gaussian" | "student-t"; ``bearing_dof``: student-t
+    degrees of freedom (> 2); ``outlier_rate``: fraction of bearings uniformly wrong;
+    ``model_sigma``: sigma_f of the implicit residual, m; ``sensor_frame``: "world"
+    (goniometer azimuth) or "body" (bearing from the robot's heading).
+    """
+
+    name: str = "paper-2016"
+    step: float = 0.01
+    step_rel_bound: float = 0.01
+    heading_bound_deg: float = 0.1
+    bearing_bound_deg: float = 10.0
+    bearing_noise: str = "uniform"
+    bearing_dof: float = 3.0
+    outlier_rate: float = 0.0
+    model_sigma: float = 0.0
+    sensor_frame: str = "world"
+
+    def __post_init__(self) -> None:
+        def finite(name: str, positive: bool = False) -> None:
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 or (
+                    positive and v == 0):
+                kind = "positive" if positive else "non-negative"
+                raise ConfigError(f"mission {self.name!r}: {name} must be a finite {kind} number, got {v!r}")
+
+        finite("step", positive=True)
+        for name in ("step_rel_bound", "heading_bound_deg", "bearing_bound_deg", "model_sigma"):
+            finite(name)
+        if self.sensor_frame not in FRAMES:
+            raise ConfigError(f"mission {self.name!r}: sensor_frame must be 'world' or 'body', got {self.sensor_frame!r}")
+        try:
+            self.bearing_noise_model
+        except InputError as exc:
+            raise ConfigError(f"mission {self.name!r}: {exc}") from exc
+
+    @property
+    def motion_noise(self) -> MotionNoise:
+        return MotionNoise(self.step_rel_bound, math.radians(self.heading_bound_deg))
+
+    @property
+    def bearing_bound(self) -> float:
+        """rad"""
+        return math.radians(self.bearing_bound_deg)
+
+    @property
+    def bearing_std(self) -> float:
+        """rad, bound / sqrt(3)"""
+        return uniform_std(self.bearing_bound)
+
+    @property
+    def bearing_noise_model(self) -> BearingNoise:
+        """The bearing error model (kind, std = bound / sqrt(3), dof, outlier rate)."""
+        return BearingNoise(self.bearing_noise, self.bearing_std, self.bearing_dof, self.outlier_rate)
+
+    def mission(self) -> "MissionModel":
+        """The mission model alone (for a scenario: without its truth)."""
+        return MissionModel(**{f.name: getattr(self, f.name) for f in fields(MissionModel)})
+
+    def with_(self, **changes) -> "MissionModel":
+        return replace(self, **changes)
+
+    @classmethod
+    def from_mapping(cls, data: dict[str, Any], name: str, *, where: str = "", ignore: tuple[str, ...] = ()
+                     ) -> "MissionModel":
+        """A mission (named ``name`` unless ``data`` names it) from a scenario file's keys;
+        keys in ``ignore`` (another layer's, such as the truth) are skipped, any other
+        unknown key is a ConfigError that starts with ``where``."""
+        known = {f.name for f in fields(MissionModel)}
+        unknown = sorted(set(data) - known - set(ignore))
+        where = where or f"mission {name!r}"
+        if unknown:
+            raise ConfigError(f"{where}: unknown keys {', '.join(unknown)}")
+        values = {k: v for k, v in data.items() if k in known}
+        values.setdefault("name", name)
+        if not isinstance(values["name"], str):
+            raise ConfigError(f"{where}: name must be a string, got {values['name']!r}")
+        try:
+            return MissionModel(**values)
+        except TypeError as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
+
+
+#: mission presets; sim.scenarios adds the truth of each
+MISSIONS: dict[str, MissionModel] = {
+    "paper-2016": MissionModel(),
+    # same experiment, bearing in the robot's body frame (BearingFactor2D on Pose2)
+    "paper-2016-body": MissionModel(name="paper-2016-body", sensor_frame="body"),
+    # field-sized: 2 m steps, 3 deg bearings, 2 % / 1 deg odometry
+    "field-100m": MissionModel(name="field-100m", step=2.0, bearing_bound_deg=3.0, heading_bound_deg=1.0,
+                               step_rel_bound=0.02),
+}

@@ -1,0 +1,125 @@
+"""The service's request/reply API: the ``service/{state,config,health,mission}`` queryables.
+
+Requests are JSON; replies are ``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``,
+and every refusal is a counted reason on diagnostics. A config change is validated,
+journaled, then applied; a mission command is a transition of the mission state machine.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+from robustloc.service.intake import MAX_PAYLOAD
+from robustloc.service.journal import JournalError
+from robustloc.service.vehicles import Link, Mission
+
+from robustloc.errors import ConfigError, RobustlocError
+
+
+class ServiceApi:
+    """Queryable handlers (mixed into ServiceCore)."""
+
+    def change_config(self, changes: Any) -> dict[str, Any]:
+        """Validate and apply a run-time config change (journaled first); ConfigError if bad."""
+        if not isinstance(changes, dict):
+            self.reject("config", "payload must be a JSON object")
+            raise ConfigError("config change must be a JSON object")
+        try:
+            new = self.config.with_changes(changes, runtime_only=True)
+        except ConfigError as exc:
+            self.reject("config", str(exc))
+            raise
+        self.journal.append("config", {"config": new.runtime_dict(), "reason": "request", "changes": changes})
+        self.config = new
+        self.counters["config.changes"] += 1
+        return new.runtime_dict()
+
+    def mission_command(self, command: str | None) -> dict[str, Any]:
+        now = self.clock()
+        if command in (None, "", "status"):
+            pass
+        elif command == "start" or command == "resume":
+            if self.mission in (Mission.COMPLETED,):
+                self.reject("mission", f"{command}: mission already {self.mission}")
+                raise ConfigError(f"mission already {self.mission}: {self.mission_reason}")
+            self._set_mission(Mission.RUNNING, command)
+            for vs in self.vehicles.values():
+                if vs.link == Link.READY:
+                    self._resume_vehicle(vs, now)
+        elif command == "pause":
+            if self.mission != Mission.RUNNING:
+                self.reject("mission", f"pause: mission is {self.mission}")
+                raise ConfigError(f"cannot pause a {self.mission} mission")
+            self._set_mission(Mission.PAUSED, "request")
+        elif command == "stop":
+            self._set_mission(Mission.STOPPED, "request")
+        else:
+            self.reject("mission", f"unknown mission command {command!r}")
+            raise ConfigError(f"unknown mission command {command!r}: use start, pause, resume, stop or status")
+        return self.mission_status()
+
+    def request(self, name: str, payload: bytes) -> dict[str, Any]:
+        """Answer a ``config`` or ``mission`` queryable request with a payload (JSON bytes):
+        ``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``; every refusal is counted."""
+        try:
+            if len(payload) > MAX_PAYLOAD:
+                self.reject(name, f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+                raise ConfigError(f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+            try:
+                request = json.loads(payload.decode("utf-8"), parse_constant=_no_constant) if payload else {}
+            except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+                self.reject(name, f"request is not JSON: {exc}")
+                raise ConfigError(f"request is not JSON: {exc}") from exc
+            if name == "config":
+                return {"ok": True, "config": self.change_config(request)}
+            if name == "mission":
+                cmd = request.get("command") if isinstance(request, dict) else None
+                if not isinstance(request, dict) or (cmd is not None and not isinstance(cmd, str)):
+                    usage = 'mission request must be {"command": "start|pause|resume|stop|status"}'
+                    self.reject(name, usage)
+                    raise ConfigError(usage)
+                return {"ok": True, "mission": self.mission_command(cmd)}
+            return {"ok": False, "error": f"unknown queryable {name}"}
+        except JournalError:
+            raise   # not a refused request: the service cannot go on (fail-stop)
+        except RobustlocError as exc:
+            return {"ok": False, "error": str(exc)}
+
+    def mission_status(self) -> dict[str, Any]:
+        return {"state": self.mission, "reason": self.mission_reason,
+                "steps": {v: vs.steps for v, vs in self.vehicles.items()},
+                "max_steps": self.config.max_steps}
+
+    def state(self) -> dict[str, Any]:
+        now = self.clock()
+        snap = self.snapshot
+        return {
+            "mission": self.mission_status(),
+            "config": self.config.runtime_dict(),
+            "vehicles": {v: vs.to_dict(now) for v, vs in self.vehicles.items()},
+            "estimate": None if snap is None else {
+                "step": snap.step, "observable": snap.observable, "reason": snap.reason,
+                "source": None if snap.source is None else [float(c) for c in snap.source],
+                "source_cov": None if snap.source_cov is None else np.asarray(snap.source_cov).tolist(),
+                "bearings": snap.bearings},
+            "plans": {v: p.to_dict() for v, p in self.last_plan.items()},
+            "counters": dict(self.counters),
+            "journal": {"path": str(self.journal.path), "events": self.journal.appended},
+            "timings": dict(self.timings),
+        }
+
+    def health(self, worker_alive: bool) -> dict[str, Any]:
+        now = self.clock()
+        lost = [v for v, vs in self.vehicles.items() if vs.link == Link.LOST]
+        rebooted = [v for v, vs in self.vehicles.items() if vs.link == Link.REBOOTED]
+        status = "ok" if worker_alive and not lost and not rebooted else "degraded"
+        return {"status": status, "worker_alive": worker_alive, "mission": self.mission,
+                "vehicles_lost": lost, "vehicles_rebooted": rebooted, "uptime_s": round(now - self.started_wall, 3),
+                "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),
+                "estimator_failures": self.counters.get("estimator.failures", 0)}
+
+
+def _no_constant(name: str) -> float:
+    raise ValueError(f"non-finite number {name} is not allowed")

@@ -1,0 +1,157 @@
+"""Bearing intake: validation, association with the pose at its time, reordering.
+
+Each vehicle's LOCAL_POSITION_NED (its odometry belief, in ``time_boot_ms``) is kept in a
+short history; a bearing stamped ``t`` (s, vehicle clock) is attached to the belief at
+``t``: a new pose (odometry step from the last pose) when the vehicle moved, else the
+last pose. A bearing newer than the newest telemetry is held until telemetry reaches its
+time (Zenoh keys are not ordered against each other); an older one within
+``reorder_window`` s is attached to the pose at its time; older than that it is refused
+with a counted reason. Bearings before a vehicle's first position wait (``early``), and
+those that come while its telemetry is behind its newest sample (a possible reboot) wait
+as ``suspect`` until that resolves. Accepted bearings are *staged*: journaled and applied
+by the next :meth:`ServiceCore.flush`.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+
+from robustloc.bridges.messages import Bearing, MessageError
+from robustloc.service.recovery import apply_event
+from robustloc.service.vehicles import Link, Phase, VehicleState
+
+FUTURE_TOLERANCE = 5.0  # s a bearing may lead the vehicle's newest telemetry before it is refused
+HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
+MAX_EARLY = 256         # bearings kept per vehicle before its first position
+MIN_MOVE = 1e-3         # fraction of a step below which telemetry jitter is not a move (no odometry)
+MAX_PAYLOAD = 64 * 1024  # bytes of a bearing or request payload; larger ones are refused unparsed
+
+
+class BearingIntake:
+    """The bearing's way in (mixed into ServiceCore; uses its vehicles, counters,
+    :meth:`ServiceCore.reject` and the staged list :meth:`ServiceCore.flush` commits)."""
+
+    def handle_bearing_payload(self, key_vehicle: int | None, payload: bytes, now: float,
+                               received: float | None = None) -> None:
+        """A sample on ``<prefix>/<vehicle>/bearing``: decode, check, hold or process.
+        ``received``: ``time.perf_counter()`` when the transport delivered it (for the
+        ``ingest_ms`` / ``service_ms`` timings of the step it starts)."""
+        if received is not None and self._received is None:
+            self._received = received
+        if len(payload) > MAX_PAYLOAD:
+            self.reject("bearing", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+            return
+        try:
+            b = Bearing.from_bytes(payload)
+        except MessageError as exc:
+            self.reject("bearing", f"undecodable: {exc}")
+            return
+        vs = self.vehicles.get(b.vehicle)
+        if vs is None:
+            self.reject("bearing", f"unknown vehicle {b.vehicle}")
+            return
+        if vs.link == Link.REBOOTED:
+            self.reject("bearing", f"vehicle {b.vehicle} rebooted: its bearings are not used", publish=False)
+            return
+        if key_vehicle is not None and key_vehicle != b.vehicle:
+            self.reject("bearing", f"vehicle {b.vehicle} published on vehicle {key_vehicle}'s key")
+            return
+        if not vs.registered:
+            # valid but early (Zenoh keys are not ordered against each other): kept until the
+            # vehicle's first position, at most MAX_EARLY of them
+            if len(vs.early) >= MAX_EARLY:
+                self.reject("bearing", f"vehicle {b.vehicle} has no position yet ({MAX_EARLY} bearings waiting)")
+                return
+            vs.early.append(b)
+            self.counters["bearing.before_position"] += 1
+            return
+        self._check_bearing(vs, b, now)
+
+    def _check_bearing(self, vs: VehicleState, b: Bearing, now: float) -> None:
+        if vs.seen((b.time, b.azimuth)):
+            # a re-delivery (Zenoh history after a restart, a retransmission): already journaled
+            self.counters["bearing.already_journaled"] += 1
+            return
+        if any(h.time == b.time and h.azimuth == b.azimuth for _w, h in vs.held):
+            self.counters["bearing.already_held"] += 1
+            return
+        # until live telemetry arrives (just after a restart) the newest journaled pose is the reference
+        ref = vs.newest_time
+        if b.time > ref + FUTURE_TOLERANCE:
+            self.reject("bearing", f"timestamp {b.time:.3f} s is {b.time - ref:.1f} s ahead of "
+                                   f"vehicle {b.vehicle}'s telemetry")
+            return
+        if b.time < vs.last_bearing_time - self.config.reorder_window:
+            self.reject("bearing", f"out of order by {vs.last_bearing_time - b.time:.3f} s "
+                                   f"> reorder window {self.config.reorder_window} s")
+            return
+        if b.time < vs.pose_times[0] - self.config.reorder_window:
+            self.reject("bearing", f"timestamp {b.time:.3f} s predates vehicle {b.vehicle}'s first position "
+                                   f"({vs.pose_times[0]:.3f} s)")
+            return
+        if vs.back_since is not None:
+            # the telemetry is behind its newest sample: the clock may have restarted, and
+            # then this bearing's time means nothing on the track; decided when it resolves
+            if len(vs.suspect) >= MAX_EARLY:
+                self.reject("bearing", f"vehicle {b.vehicle}'s telemetry is behind its newest sample "
+                                       f"({MAX_EARLY} bearings waiting)")
+                return
+            vs.suspect.append(b)
+            self.counters["bearing.suspect"] += 1
+            return
+        if b.time > vs.telemetry_time + 1e-9:
+            vs.held.append((now, b))
+            self.counters["bearing.held"] += 1
+            return
+        self._stage(vs, b)
+
+    def _release_held(self, vs: VehicleState, now: float, force: bool = False) -> None:
+        if not vs.held or not vs.telemetry:   # no live telemetry yet: nothing to attach a pose to
+            return
+        keep = []
+        for wall, b in sorted(vs.held, key=lambda wb: wb[1].time):
+            if b.time <= vs.telemetry_time + 1e-9 or force or now - wall > HOLD_TIMEOUT:
+                self._stage(vs, b)
+            else:
+                keep.append((wall, b))
+        vs.held = keep
+
+    def _stage(self, vs: VehicleState, b: Bearing) -> None:
+        """Accept a checked bearing: associate it with a pose and stage its journal events
+        (odometry step if the vehicle moved, then the bearing); :meth:`flush` makes them
+        durable in one transaction and only then applies them."""
+        v = vs.vehicle
+        if b.time < vs.pose_times[-1] - 1e-9:
+            # late but within the window: the pose at its time
+            k = max(bisect.bisect_right(vs.pose_times, b.time + 1e-9) - 1, 0)
+        else:
+            belief = vs.belief_at(b.time) or vs.pose_belief[-1]
+            last = vs.pose_belief[-1]
+            d = (belief[0] - last[0], belief[1] - last[1])
+            # below 0.1 % of a step the vehicle has not moved: a sub-micron odometry factor
+            # makes the graph indeterminate (GTSAM), so the bearing joins the last pose
+            if math.hypot(*d) > MIN_MOVE * max(self._step(), 1e-9):
+                ev = {"vehicle": v, "displacement": list(d), "heading": math.atan2(d[1], d[0]), "time": b.time,
+                      "belief": list(belief)}
+                self._staged.append(("odometry", v, ev))
+                vs.pose_times.append(b.time)
+                vs.pose_belief.append(tuple(belief))
+            k = len(vs.pose_times) - 1
+        completes = (vs.phase == Phase.AWAITING_BEARING and vs.arrival_time is not None
+                     and b.time >= vs.arrival_time - 1e-6)
+        if completes:
+            vs.phase = Phase.COMPLETING
+        floor = self.mission_model.bearing_std if self.config.sigma_floor < 0 else self.config.sigma_floor
+        ev = {"vehicle": v, "pose_index": k, "azimuth": b.azimuth, "azimuth_raw": b.azimuth, "frame": b.frame,
+              "sigma": max(b.sigma, floor), "sigma_reported": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
+        self._staged.append(("bearing", v, ev))
+        vs.remember((b.time, b.azimuth), b.time, self.config.reorder_window)
+        vs.last_bearing_time = max(vs.last_bearing_time, b.time)
+
+    def _register(self, vs: VehicleState, t: float, x: float, y: float) -> None:
+        ev = {"vehicle": vs.vehicle, "start": [x, y, vs.yaw], "time": t}
+        self.journal.append("vehicle", ev, vehicle=vs.vehicle)
+        apply_event(self.est, ("vehicle", ev))
+        vs.registered = True
+        vs.pose_times, vs.pose_belief = [t], [(x, y)]

@@ -1,0 +1,178 @@
+"""Recovery: the journal as the service's memory (restore, replan, replay).
+
+Everything the service accepts is journaled *before* it is acted on, and the estimator is
+driven only through :func:`apply_event`, so replaying a journal (:func:`replay_events`)
+rebuilds exactly the live state. :class:`Recovery` (a part of
+:class:`~robustloc.service.core.ServiceCore`) restores a restarted service from its journal:
+the estimator, each vehicle's poses and steps, the runtime config, the mission state, each
+vehicle's last unfinished target, and the plans of the last update when they were not yet
+written.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from robustloc.bridges.messages import Plan
+from robustloc.graphs.estimator import EstimatorConfig, make_estimator
+from robustloc.service.config import RUNTIME_KEYS, ServiceConfig
+from robustloc.service.journal import JournalEvent
+from robustloc.service.vehicles import Mission, Phase, VehicleState
+
+from robustloc.errors import ConfigError, InputError
+
+log = logging.getLogger(__name__)
+
+
+def estimator_config(config: ServiceConfig) -> EstimatorConfig:
+    sc = config.mission()
+    return EstimatorConfig(bearing_std=sc.bearing_std, motion=sc.motion_noise, lag=config.lag)
+
+
+def apply_event(est, ev: JournalEvent | tuple[str, dict]):
+    """Apply one journaled event to an estimator; returns the snapshot of an ``update``.
+
+    The live service and ``replay`` both go through here, so they make the same calls in
+    the same order. An event the estimator refuses raises InputError in both.
+    """
+    kind, p = (ev.kind, ev.payload) if isinstance(ev, JournalEvent) else ev
+    if kind == "vehicle":
+        est.add_vehicle(int(p["vehicle"]), tuple(p["start"]))
+    elif kind == "odometry":
+        est.add_odometry(int(p["vehicle"]), tuple(p["displacement"]), float(p["heading"]))
+    elif kind == "bearing":
+        est.add_bearing(int(p["vehicle"]), float(p["azimuth"]), frame=p["frame"], sigma=float(p["sigma"]),
+                        pose_index=int(p["pose_index"]))
+    elif kind == "update":
+        return est.update()
+    return None
+
+
+def journaled_estimator_config(events, config: ServiceConfig) -> ServiceConfig:
+    """``config`` with the estimator settings (estimator, lag, scenario) the
+    journal's first run was started with, when it recorded them: the graph a replay
+    builds is then the live one whatever the defaults are now."""
+    for ev in events:
+        kind, p = (ev.kind, ev.payload) if isinstance(ev, JournalEvent) else ev
+        if kind == "config" and isinstance(p.get("estimator"), dict):
+            try:
+                return config.with_changes(p["estimator"])
+            except ConfigError as exc:
+                log.warning("journaled estimator settings ignored: %s", exc)
+            break
+    return config
+
+
+def replay_events(events, config: ServiceConfig):
+    """Rebuild an estimator from journal events; returns (estimator, snapshots)."""
+    est = make_estimator(config.estimator, estimator_config(config))
+    snaps = []
+    for ev in events:
+        try:
+            snap = apply_event(est, ev)
+        except InputError as exc:
+            log.warning("journal event %s refused on replay: %s", getattr(ev, "seq", "?"), exc)
+            continue
+        if snap is not None:
+            snaps.append(snap)
+    return est, snaps
+
+
+
+class Recovery:
+    """Restore and replan (mixed into ServiceCore; uses its journal, estimator, vehicles,
+    config, mission state and :meth:`ServiceCore._decide`)."""
+
+    def _restore(self) -> None:
+        """Rebuild from an existing journal: estimator, per-vehicle poses and steps, the
+        runtime config, the mission state and each vehicle's last unfinished target."""
+        events = list(self.journal.events())
+        if not events:
+            self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "start",
+                                           "estimator": self.config.estimator_dict()})
+            return
+        plan_from: dict[str, list[float]] = {}   # planning inputs of the last update ...
+        planned: set[int] = set()                # ... and the vehicles planned after it
+        completing: list[VehicleState] = []      # vehicles whose step the next update completes
+        completed: list[VehicleState] = []       # ... and those the last update completed
+        for ev in events:
+            p = ev.payload
+            if ev.kind == "config":
+                try:   # keys of another version (not runtime settings now) are left out
+                    known = {k: v for k, v in p["config"].items() if k in RUNTIME_KEYS}
+                    self.config = self.config.with_changes(known, runtime_only=True)
+                except ConfigError as exc:
+                    log.warning("journal config event %d ignored: %s", ev.seq, exc)
+                continue
+            if ev.kind == "mission":
+                self.mission, self.mission_reason = Mission(p["state"]), p.get("reason", "")
+                continue
+            v = ev.vehicle
+            vs = self.vehicles.get(v) if v is not None else None
+            if ev.kind == "plan" and vs is not None:
+                vs.target, vs.heading = tuple(p["target"][:2]), p["heading"]
+                vs.phase, vs.plan_time = Phase.MOVING, float(p["time"])
+                self.last_plan[v] = Plan.from_dict(p)
+                planned.add(v)
+                continue
+            try:
+                snap = apply_event(self.est, ev)
+            except InputError as exc:
+                log.warning("journal event %d refused on restore: %s", ev.seq, exc)
+                continue
+            if snap is not None:
+                self.snapshot = snap
+            if ev.kind == "update":
+                plan_from, planned = p.get("plan_from", {}), set()
+                completed, completing = completing, []
+            if vs is None:
+                continue
+            if ev.kind == "vehicle":
+                vs.registered = True
+                vs.pose_times, vs.pose_belief = [p["time"]], [tuple(p["start"][:2])]
+            elif ev.kind == "odometry":
+                vs.pose_times.append(p["time"])
+                vs.pose_belief.append(tuple(p["belief"]))
+            elif ev.kind == "bearing":
+                vs.bearings_used += 1
+                vs.last_bearing_time = max(vs.last_bearing_time, p["time"])
+                vs.remember((p["time"], p["azimuth_raw"]), p["time"], self.config.reorder_window)
+                if p.get("completes_step"):
+                    vs.steps += 1
+                    vs.phase, vs.target, vs.plan_time = Phase.IDLE, None, None
+                    completing.append(vs)
+        for vs in self.vehicles.values():
+            if self.config.max_steps and vs.steps >= self.config.max_steps:
+                vs.phase = Phase.DONE
+        if plan_from and not planned:
+            self._replan(plan_from, completed)
+        self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "restart",
+                                       "estimator": self.config.estimator_dict()})
+        log.info("restored from journal %s: %d events, %d bearings, mission %s", self.journal.path,
+                 len(events), len(self.est.bearings), self.mission)
+
+    def _replan(self, plan_from: dict[str, list[float]], completed: list["VehicleState"]) -> None:
+        """The journal ends with an update whose plans were not yet written (they are
+        deferred, see :meth:`flush`) although the targets may have been sent: make the
+        same decisions again from the same inputs (budgets, then each vehicle in turn
+        from the telemetry sample journaled with the update) and journal them."""
+        if self.mission != Mission.RUNNING:
+            return
+        for vs in completed:
+            self._check_budgets(vs)
+        plans = []
+        for vs in self.vehicles.values():
+            sample = plan_from.get(str(vs.vehicle))
+            if sample is None or vs.phase != Phase.IDLE or self.mission != Mission.RUNNING:
+                continue
+            vs.telemetry.append(tuple(float(c) for c in sample))
+            try:
+                plan = self._decide(vs)
+            finally:
+                vs.telemetry.clear()   # live telemetry only from the vehicle
+            vs.plan_time = plan.time
+            plans.append(("plan", vs.vehicle, plan.to_dict()))
+        if plans:
+            self.journal.append_many(plans)
+            self.counters["restore.replanned"] += len(plans)
+            log.info("restore: recomputed %d plan(s) of the last update", len(plans))

@@ -1,0 +1,374 @@
+"""Vehicles: the link and mission state machines, per vehicle (ArduPilot Rover conventions).
+
+Link (:class:`Link`)::
+
+    waiting (no heartbeat) -> configuring (DO_SET_MODE GUIDED, ARM, retried until the
+    heartbeat shows GUIDED + armed) -> ready
+    ready -> configuring (the vehicle left GUIDED/armed) ; any -> lost (no heartbeat for
+    heartbeat_timeout: stop commanding) -> configuring (heartbeat back; resend the target)
+    any -> rebooted (its clock went back: out of the mission, never commanded again)
+
+Step of a vehicle (:class:`Phase`)::
+
+    idle -> [a first bearing of its own, or bearing_timeout] -> moving
+    (SET_POSITION_TARGET_LOCAL_NED, type_mask 3580) -> awaiting-bearing (arrived within
+    tolerance) -> completing (its bearing is staged) -> idle (the update took it; plan the
+    next step) ... -> done (step or covariance budget met); out (rebooted)
+
+Mission (:class:`Mission`): idle -> running <-> paused; -> stopped; -> completed. Every
+mission transition is journaled with its cause (:meth:`VehicleControl._set_mission`).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from robustloc.bridges import autopilot
+from robustloc.bridges.autopilot import (
+    GUIDED,
+    Arm,
+    Attitude,
+    CommandAck,
+    GoTo,
+    Heartbeat,
+    LocalPosition,
+    SetMode,
+    StatusText,
+)
+
+log = logging.getLogger(__name__)
+
+M = mavlink2
+DUPLICATE_MEMORY = 8_192  # accepted-bearing keys kept per vehicle for the duplicate check
+MAX_COORDINATE = 1e7    # m: |x|, |y| of LOCAL_POSITION_NED beyond this are implausible (Earth ~6.4e6 m)
+MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (while the link is up)
+REBOOT_CONFIRM = 2.0    # s wall of telemetry only behind the newest sample before it counts as a reboot
+REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered burst is neither)
+
+
+class Link(enum.StrEnum):
+    """A vehicle's MAVLink link, as the service sees it."""
+
+    WAITING = "waiting"
+    CONFIGURING = "configuring"
+    READY = "ready"
+    LOST = "lost"
+    REBOOTED = "rebooted"
+
+
+class Phase(enum.StrEnum):
+    """Where a vehicle is in its current step."""
+
+    IDLE = "idle"
+    MOVING = "moving"
+    AWAITING_BEARING = "awaiting-bearing"
+    COMPLETING = "completing"
+    DONE = "done"
+    OUT = "out"
+
+
+class Mission(enum.StrEnum):
+    """The mission's state (journaled on every transition)."""
+
+    IDLE = "idle"
+    RUNNING = "running"
+    PAUSED = "paused"
+    STOPPED = "stopped"
+    COMPLETED = "completed"
+
+
+@dataclass
+class VehicleState:
+    vehicle: int
+    link: Link = Link.WAITING
+    phase: Phase = Phase.IDLE
+    hb_wall: float | None = None
+    mode: int | None = None
+    armed: bool = False
+    last_command_wall: float = -math.inf
+    telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
+    yaw: float = 0.0
+    registered: bool = False
+    pose_times: list = field(default_factory=list)   # vehicle clock s of each pose
+    pose_belief: list = field(default_factory=list)  # believed (x, y) of each pose
+    target: tuple[float, float] | None = None
+    heading: float | None = None
+    target_wall: float = 0.0
+    resends: int = 0
+    arrival_time: float | None = None
+    arrival_wall: float = 0.0
+    ready_wall: float = 0.0          # wall when the link last became ready
+    bearings_used: int = 0           # its bearings the estimator took (its first look is one)
+    steps: int = 0
+    last_bearing_time: float = -math.inf
+    held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
+    plan_time: float | None = None   # vehicle time of a target restored from the journal
+    early: list = field(default_factory=list)   # Bearings received before the first position
+    resume_pending: bool = False     # restored target: resume on the first telemetry sample
+    back_since: float | None = None  # wall of the first of the samples on a restarted clock
+    clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
+    back_count: int = 0
+    suspect: list = field(default_factory=list)   # Bearings that came while the telemetry was behind
+    accepted: dict = field(default_factory=dict)    # (time, azimuth) -> time, duplicate check
+    _prune_at: int = 4096
+    #   (pruned to the reorder window: anything older is refused as out of order anyway)
+
+    def remember(self, key: tuple, t: float, window: float) -> None:
+        """Record an accepted bearing's key for the duplicate check; forget those older
+        than the reorder window (refused as out of order anyway) and, past
+        DUPLICATE_MEMORY keys, the oldest (8x the 1 024 samples a publisher's
+        cache can re-deliver), so memory stays bounded at any bearing rate."""
+        self.accepted[hash(key)] = t
+        if len(self.accepted) > DUPLICATE_MEMORY:
+            del self.accepted[next(iter(self.accepted))]
+        if len(self.accepted) > self._prune_at:
+            horizon = max(self.last_bearing_time, t) - window - 1e-6
+            self.accepted = {k: v for k, v in self.accepted.items() if v >= horizon}
+            self._prune_at = max(4096, 2 * len(self.accepted))   # amortised O(1)
+
+    def seen(self, key: tuple) -> bool:
+        return hash(key) in self.accepted
+
+    @property
+    def telemetry_time(self) -> float:
+        return self.telemetry[-1][0] if self.telemetry else -math.inf
+
+    @property
+    def newest_time(self) -> float:
+        """Vehicle clock s of the newest sample known: live telemetry, else (just after a
+        restart of ours) the newest journaled pose."""
+        return self.telemetry_time if self.telemetry else self.pose_times[-1] if self.pose_times else -math.inf
+
+    def belief_at(self, t: float) -> tuple[float, float] | None:
+        """Believed (x, y) at vehicle time t: the newest telemetry sample at or before t
+        (scanned from the newest end: bearings are nearly always recent, so O(1))."""
+        if not self.telemetry:
+            return None
+        for s in reversed(self.telemetry):
+            if s[0] <= t + 1e-9:
+                return (s[1], s[2])
+        s = self.telemetry[0]
+        return (s[1], s[2])
+
+    def to_dict(self, now: float) -> dict[str, Any]:
+        return {
+            "link": self.link, "phase": self.phase, "mode": self.mode, "armed": self.armed,
+            "heartbeat_age": None if self.hb_wall is None else round(now - self.hb_wall, 3),
+            "steps": self.steps, "target": self.target, "heading": self.heading,
+            "position": list(self.telemetry[-1][1:]) if self.telemetry else None,
+            "poses": len(self.pose_times),
+        }
+
+
+
+class VehicleControl:
+    """The link and mission controller (mixed into ServiceCore; uses its vehicles,
+    journal, estimator, outputs and encoder)."""
+
+    def handle_mavlink(self, vehicle: int, msg: Any, now: float) -> None:
+        """A parsed MAVLink message from ``vehicle``'s link: counted by type, then its
+        telemetry value (bridges.autopilot.decode) drives the vehicle's state."""
+        vs = self.vehicles.get(vehicle)
+        if vs is None:
+            self.counters["mavlink.unknown_vehicle"] += 1
+            return
+        if msg.get_srcSystem() != vehicle:
+            self.counters["mavlink.wrong_system"] += 1
+            return
+        self.counters[f"mavlink.{msg.get_type()}"] += 1
+        tm = autopilot.decode(msg)
+        if isinstance(tm, Heartbeat):
+            self._on_heartbeat(vs, tm, now)
+        elif isinstance(tm, LocalPosition):
+            self._on_position(vs, tm, now)
+        elif isinstance(tm, Attitude):
+            if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:
+                vs.yaw = tm.yaw
+            else:
+                self.reject("mavlink", f"vehicle {vehicle} ATTITUDE yaw {tm.yaw!r} out of range", publish=False)
+        elif isinstance(tm, CommandAck):
+            if not tm.accepted:
+                self.reject("mavlink", f"vehicle {vehicle} refused command {tm.command}: result {tm.result}")
+        elif isinstance(tm, StatusText):
+            log.debug("vehicle %d: %s", vehicle, tm.text)
+
+    def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float) -> None:
+        if not hb.from_autopilot:
+            return
+        vehicle = vs.vehicle
+        vs.hb_wall = now
+        vs.mode = hb.custom_mode
+        vs.armed = hb.armed
+        if vs.link in (Link.WAITING, Link.LOST):
+            log.info("vehicle %d heartbeat %s", vehicle, "back" if vs.link == Link.LOST else "seen")
+            if vs.link == Link.LOST:
+                self.counters["vehicle.heartbeat_back"] += 1
+            # after a lost link, or a restart of ours with its telemetry restored from the
+            # journal, the vehicle may have rebooted meanwhile: see its clock go on first
+            vs.clock_checked = not (vs.telemetry or vs.pose_times)
+            vs.link = Link.CONFIGURING
+        if vs.link == Link.CONFIGURING:
+            self._configure(vs, now)
+        elif vs.link == Link.READY and (vs.mode != GUIDED or not vs.armed):
+            log.warning("vehicle %d left GUIDED/armed (mode %s armed %s)", vehicle, vs.mode, vs.armed)
+            vs.link = Link.CONFIGURING
+            # a failsafe, a pilot, or a reboot: set GUIDED and arm again only once a
+            # telemetry sample shows the vehicle's clock went on (after a reboot it does not)
+            vs.clock_checked = not (vs.telemetry or vs.pose_times)
+            self._configure(vs, now)
+
+    def _on_position(self, vs: VehicleState, pos: LocalPosition, now: float) -> None:
+        vehicle = vs.vehicle
+        if vs.link == Link.REBOOTED:
+            self.counters["mavlink.telemetry_after_reboot"] += 1
+            return
+        t, x, y = pos.time, pos.x, pos.y
+        if not (math.isfinite(x) and math.isfinite(y)):
+            self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED not finite")
+            return
+        if max(abs(x), abs(y)) > MAX_COORDINATE:
+            self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED ({x:.3g}, {y:.3g}) m implausible")
+            return
+        if t < vs.newest_time:
+            self.counters["mavlink.telemetry_out_of_order"] += 1
+            self._clock_back(vs, t, now)
+            return
+        if vs.telemetry and vs.link != Link.LOST and t > vs.telemetry_time + MAX_TELEMETRY_JUMP:
+            self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED time {t:.3f} s jumps "
+                                   f"{t - vs.telemetry_time:.0f} s ahead")
+            return
+        vs.back_since, vs.back_count = None, 0
+        vs.telemetry.append((t, x, y))
+        if vs.suspect:   # the clock went on after all: check them as they came
+            suspect, vs.suspect = vs.suspect, []
+            for b in suspect:
+                self._check_bearing(vs, b, now)
+        if not vs.clock_checked:
+            vs.clock_checked = True
+            if vs.link == Link.CONFIGURING:
+                self._configure(vs, now)
+        if not vs.registered:
+            self._register(vs, t, x, y)
+            early, vs.early = vs.early, []
+            for b in early:
+                self._check_bearing(vs, b, now)
+        if vs.phase == Phase.MOVING and vs.target is not None:
+            if math.hypot(x - vs.target[0], y - vs.target[1]) <= self._tolerance():
+                # at the target: after a restart the bearing may predate this sample, so any
+                # bearing after the plan was made completes the step
+                arrival = t if vs.plan_time is None else min(t, vs.plan_time + 1e-3)
+                vs.phase, vs.arrival_time, vs.arrival_wall = Phase.AWAITING_BEARING, arrival, now
+                vs.plan_time = None
+        if vs.resume_pending and vs.link == Link.READY:
+            vs.resume_pending = False
+            self._resume_vehicle(vs, now)
+        self._release_held(vs, now)
+
+    def _clock_back(self, vs: VehicleState, t: float, now: float) -> None:
+        """A telemetry sample behind the newest: reordered, re-delivered (a burst, after a
+        restart), or the vehicle's clock restarted. Only samples that keep coming behind for
+        REBOOT_CONFIRM s of wall time (and REBOOT_SAMPLES of them, none in order between:
+        a live stream is never that far out of order) are a reboot: then the vehicle's
+        clock, and with it its poses and bearings, can no longer be tied to its track, and
+        after a reboot an autopilot may also have a new local origin. The vehicle leaves the
+        mission (:meth:`_rebooted`)."""
+        if vs.back_since is None:
+            vs.back_since, vs.back_count = now, 0
+        vs.back_count += 1
+        if vs.back_count >= REBOOT_SAMPLES and now - vs.back_since >= REBOOT_CONFIRM:
+            self._rebooted(vs, t, now)
+
+    def _rebooted(self, vs: VehicleState, t: float, now: float) -> None:
+        """Take a rebooted vehicle out: never commanded again (not even to GUIDED and armed,
+        which a heartbeat after the reboot would otherwise start), its bearings refused,
+        reported (``link`` rebooted, ``vehicle.rebooted``, health degraded). The mission goes
+        on with the others; with none left it stops."""
+        newest = vs.newest_time
+        log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, newest)
+        self.counters["vehicle.rebooted"] += 1
+        vs.link, vs.phase, vs.target, vs.arrival_time = Link.REBOOTED, Phase.OUT, None, None
+        for b in [h for _w, h in vs.held] + vs.suspect:
+            self.reject("bearing", f"vehicle {vs.vehicle} rebooted: bearing at {b.time:.3f} s not used", publish=False)
+        vs.held, vs.suspect = [], []
+        self.reject("vehicle", f"vehicle {vs.vehicle} rebooted (its clock went back from {newest:.1f} s "
+                               f"to {t:.1f} s): out of the mission, no longer commanded")
+        if self.mission in (Mission.RUNNING, Mission.PAUSED):
+            if all(o.phase == Phase.OUT for o in self.vehicles.values()):
+                self._set_mission(Mission.STOPPED, "every vehicle rebooted")
+            else:
+                self._check_completion()
+
+    def _configure(self, vs: VehicleState, now: float) -> None:
+        if not vs.clock_checked:
+            return   # until a telemetry sample in order (:meth:`handle_mavlink`)
+        if vs.mode == GUIDED and vs.armed:
+            vs.link, vs.ready_wall = Link.READY, now
+            log.info("vehicle %d ready (GUIDED, armed)", vs.vehicle)
+            if self.mission == Mission.RUNNING:
+                self._resume_vehicle(vs, now)
+            return
+        if now - vs.last_command_wall < self.config.command_retry:
+            return
+        vs.last_command_wall = now
+        if vs.mode != GUIDED:
+            self.counters["command.set_mode"] += 1
+            self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, SetMode(GUIDED)))
+        else:
+            self.counters["command.arm"] += 1
+            self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, Arm(True)))
+
+    def _resume_vehicle(self, vs: VehicleState, now: float) -> None:
+        if vs.phase in (Phase.DONE, Phase.OUT) or not vs.registered:
+            return
+        if vs.phase == Phase.MOVING and vs.target is not None:
+            if not vs.telemetry:
+                # just restarted: the vehicle may already be at the target (and its bearing on
+                # the way); decide on the first telemetry sample instead of re-sending blindly
+                vs.resume_pending = True
+                return
+            self._send_target(vs, now, resend=True)
+        elif vs.phase == Phase.AWAITING_BEARING:
+            pass  # arrived: re-sending would make the vehicle take another bearing
+        elif vs.phase == Phase.IDLE:
+            self._plan_and_send(vs, now)
+
+    def _check_budgets(self, vs: VehicleState) -> None:
+        if self.config.max_steps and vs.steps >= self.config.max_steps:
+            vs.phase = Phase.DONE
+        snap = self.snapshot
+        if (self.config.covariance_budget > 0 and snap is not None and snap.observable
+                and math.sqrt(max(np.linalg.eigvalsh(snap.source_cov)[-1], 0.0)) <= self.config.covariance_budget):
+            for other in self.vehicles.values():
+                other.phase = Phase.DONE
+            self._set_mission(Mission.COMPLETED, f"covariance budget met: sigma_max <= {self.config.covariance_budget} m")
+            return
+        self._check_completion()
+
+    def _check_completion(self) -> None:
+        phases = [o.phase for o in self.vehicles.values()]
+        if Phase.DONE in phases and all(p in (Phase.DONE, Phase.OUT) for p in phases):
+            out = [o.vehicle for o in self.vehicles.values() if o.phase == Phase.OUT]
+            self._set_mission(Mission.COMPLETED, f"step budget met: {self.config.max_steps} steps per vehicle"
+                              + (f" (vehicles {out} rebooted and left)" if out else ""))
+
+    def _set_mission(self, state: str, reason: str) -> None:
+        self.journal.append("mission", {"state": state, "reason": reason})
+        self.mission, self.mission_reason = state, reason
+        log.info("mission %s: %s", state, reason)
+
+    def _send_target(self, vs: VehicleState, now: float, resend: bool = False) -> None:
+        if vs.link != Link.READY:
+            return
+        x, y = vs.target
+        vs.target_wall = now
+        self.counters["command.target_resent" if resend else "command.target"] += 1
+        stamp = int(1000 * (vs.telemetry_time if vs.telemetry else 0.0))
+        self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, GoTo(x, y, stamp)))
+        self.out.commands_sent()
