@@ -20,7 +20,7 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 #: ArduPilot Rover custom modes (Rover/mode.h)
-MANUAL, HOLD, GUIDED = 0, 4, 15
+MANUAL, HOLD, RTL, GUIDED = 0, 4, 11, 15
 #: SET_POSITION_TARGET_LOCAL_NED type_mask: position only (ignore velocity, acceleration, yaw)
 POSITION_ONLY_MASK = 3580
 

@@ -29,9 +29,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from robustloc.graphs.criteria import parse_criterion
 
 from robustloc.errors import InputError
+from robustloc.graphs.criteria import parse_criterion
 
 
 @dataclass(frozen=True)

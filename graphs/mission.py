@@ -17,9 +17,8 @@ import math
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
-from robustloc.graphs.models import BearingNoise, MotionNoise, uniform_std
-
 from robustloc.errors import ConfigError, InputError
+from robustloc.graphs.models import BearingNoise, MotionNoise, uniform_std
 
 FRAMES = ("world", "body")
 

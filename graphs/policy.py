@@ -40,12 +40,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from robustloc.errors import InputError
 from robustloc.graphs.criteria import NAMES, parse_criterion
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, wrap_angle
 from robustloc.graphs.planner import PlannerState, plan_heading
-
-from robustloc.errors import InputError
 
 #: bearings scored ahead by the lookahead family (graphs.planner.lookahead_scores)
 LOOKAHEAD_HORIZON = 20

@@ -11,11 +11,11 @@ import json
 from typing import Any
 
 import numpy as np
-from robustloc.service.intake import MAX_PAYLOAD
-from robustloc.service.journal import JournalError
-from robustloc.service.vehicles import Link, Mission
 
 from robustloc.errors import ConfigError, RobustlocError
+from robustloc.service.intake import MAX_PAYLOAD
+from robustloc.service.journal import JournalError
+from robustloc.service.vehicles import Control, Link, Mission
 
 
 class ServiceApi:
@@ -36,15 +36,29 @@ class ServiceApi:
         self.counters["config.changes"] += 1
         return new.runtime_dict()
 
-    def mission_command(self, command: str | None) -> dict[str, Any]:
+    def mission_command(self, command: str | None, vehicle: int | None = None) -> dict[str, Any]:
+        """start, pause, resume, stop or status. ``{"command": "resume", "vehicle": N}`` also
+        hands vehicle N back from its operator (the only way a paused-by-operator vehicle is
+        commanded again); a resume without a vehicle leaves operators' vehicles alone."""
         now = self.clock()
+        vs_one = None
+        if vehicle is not None:
+            vs_one = self.vehicles.get(vehicle)
+            if command != "resume" or vs_one is None:
+                why = (f"unknown vehicle {vehicle!r}" if vs_one is None and command == "resume"
+                       else f"a vehicle is named only with resume, not {command!r}")
+                self.reject("mission", why)
+                raise ConfigError(why)
         if command in (None, "", "status"):
             pass
         elif command == "start" or command == "resume":
-            if self.mission in (Mission.COMPLETED,):
+            if self.mission == Mission.COMPLETED:
                 self.reject("mission", f"{command}: mission already {self.mission}")
                 raise ConfigError(f"mission already {self.mission}: {self.mission_reason}")
-            self._set_mission(Mission.RUNNING, command)
+            if vs_one is not None and vs_one.control == Control.OPERATOR:
+                self.release_operator(vs_one, now, f"resume request for vehicle {vehicle}")
+            if self.mission != Mission.RUNNING:
+                self._set_mission(Mission.RUNNING, command)
             for vs in self.vehicles.values():
                 if vs.link == Link.READY:
                     self._resume_vehicle(vs, now)
@@ -76,11 +90,14 @@ class ServiceApi:
                 return {"ok": True, "config": self.change_config(request)}
             if name == "mission":
                 cmd = request.get("command") if isinstance(request, dict) else None
-                if not isinstance(request, dict) or (cmd is not None and not isinstance(cmd, str)):
-                    usage = 'mission request must be {"command": "start|pause|resume|stop|status"}'
+                veh = request.get("vehicle") if isinstance(request, dict) else None
+                if not isinstance(request, dict) or (cmd is not None and not isinstance(cmd, str)) or (
+                        veh is not None and (isinstance(veh, bool) or not isinstance(veh, int))):
+                    usage = ('mission request must be {"command": "start|pause|resume|stop|status"}, '
+                             'or {"command": "resume", "vehicle": N}')
                     self.reject(name, usage)
                     raise ConfigError(usage)
-                return {"ok": True, "mission": self.mission_command(cmd)}
+                return {"ok": True, "mission": self.mission_command(cmd, veh)}
             return {"ok": False, "error": f"unknown queryable {name}"}
         except JournalError:
             raise   # not a refused request: the service cannot go on (fail-stop)
@@ -90,7 +107,9 @@ class ServiceApi:
     def mission_status(self) -> dict[str, Any]:
         return {"state": self.mission, "reason": self.mission_reason,
                 "steps": {v: vs.steps for v, vs in self.vehicles.items()},
-                "max_steps": self.config.max_steps}
+                "max_steps": self.config.max_steps,
+                "paused_by_operator": {v: vs.control_reason for v, vs in self.vehicles.items()
+                                       if vs.control == Control.OPERATOR}}
 
     def state(self) -> dict[str, Any]:
         now = self.clock()
@@ -116,7 +135,9 @@ class ServiceApi:
         rebooted = [v for v, vs in self.vehicles.items() if vs.link == Link.REBOOTED]
         status = "ok" if worker_alive and not lost and not rebooted else "degraded"
         return {"status": status, "worker_alive": worker_alive, "mission": self.mission,
-                "vehicles_lost": lost, "vehicles_rebooted": rebooted, "uptime_s": round(now - self.started_wall, 3),
+                "vehicles_lost": lost, "vehicles_rebooted": rebooted,
+                "vehicles_paused_by_operator": [v for v, vs in self.vehicles.items() if vs.control == Control.OPERATOR],
+                "paused_by_operator": self.counters.get("vehicle.paused_by_operator", 0), "uptime_s": round(now - self.started_wall, 3),
                 "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),
                 "estimator_failures": self.counters.get("estimator.failures", 0)}
 

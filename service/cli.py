@@ -11,13 +11,13 @@ import threading
 from typing import Any
 
 import numpy as np
+
 from robustloc.bridges.zenoh_session import add_zenoh_arguments
+from robustloc.errors import RobustlocError
 from robustloc.service.config import load_config
 from robustloc.service.daemon import Service
 from robustloc.service.journal import open_existing
 from robustloc.service.recovery import journaled_estimator_config, replay_events
-
-from robustloc.errors import RobustlocError
 
 log = logging.getLogger(__name__)
 

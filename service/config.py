@@ -28,15 +28,21 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.mission import MissionModel
 from robustloc.graphs.policy import canonical_rule_name
-
-from robustloc.errors import ConfigError, InputError
 from robustloc.scenario_files import load_mission
 
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("graph", "implicit")
+#: the service's default MAVLink system id: distinct from the 255 of MAVProxy, QGroundControl
+#: and Mission Planner (a ground station alongside must stay distinguishable) and from the
+#: low ids vehicles take; an autopilot's SYSID_MYGCS names it when the service's heartbeat,
+#: not a human's ground station, is to feed the vehicle's GCS failsafe
+SERVICE_SYSTEM_ID = 245
+#: what the service commands the vehicles it controls when a mission ends
+ON_COMPLETE = ("hold", "disarm", "rtl", "none")
 RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file")
 # what the graph is built with: journaled at start, so a replay rebuilds the same graph
@@ -68,9 +74,11 @@ class ServiceConfig:
     reorder_window: float = 1.0             # s: older bearings within it are inserted in order
     sigma_floor: float = -1.0               # rad: least bearing std used; -1 = the scenario's; 0 = trust the sensor
     journal: str = "robustloc-journal.db"   # SQLite journal (WAL, synchronous=FULL)
-    system_id: int = 255                    # our MAVLink system id (ArduPilot SYSID_MYGCS default)
-    component_id: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
+    system_id: int = SERVICE_SYSTEM_ID      # our MAVLink system id: not a ground station's 255
+    component_id: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER (a companion computer)
     autostart: bool = True                  # start the mission as soon as a vehicle is ready
+    on_complete: str = "hold"               # at the mission's end (and on shutdown): hold | disarm | rtl | none
+    auto_resume_after_own_failsafe: bool = False   # re-take a vehicle that failsafed while its link was lost
     signing_key: str = ""                   # path to a 32-byte MAVLink 2 key file (0600); "" = off
     zenoh_mode: str = "peer"
     zenoh_listen: tuple[str, ...] = ()
@@ -157,6 +165,8 @@ def _validate(c: ServiceConfig) -> None:
     except InputError as exc:
         raise ConfigError(f"criterion: {exc}") from exc
     object.__setattr__(c, "criterion", key)
+    if c.on_complete not in ON_COMPLETE:
+        raise ConfigError(f"on_complete must be one of {', '.join(ON_COMPLETE)}, got {c.on_complete!r}")
     if c.estimator not in ESTIMATORS:
         raise ConfigError(f"estimator must be one of {ESTIMATORS}, got {c.estimator!r}")
     positive_int = {"candidates": (8, 100_000), "lag": (2, 100_000)}
@@ -183,6 +193,9 @@ def _validate(c: ServiceConfig) -> None:
             raise ConfigError(f"{name} must be in 1..255, got {getattr(c, name)}")
     if c.system_id in c.vehicles:
         raise ConfigError(f"system_id {c.system_id} clashes with a vehicle id")
+    if c.system_id == 255:
+        log.warning("system_id 255 is every common ground station's default: a ground station alongside "
+                    "cannot be told apart from the service")
     if c.zenoh_mode not in ("peer", "client", "router"):
         raise ConfigError(f"zenoh mode must be peer, client or router, got {c.zenoh_mode!r}")
     if not c.journal:

@@ -25,7 +25,9 @@ from collections import Counter, deque
 from typing import Any, Protocol
 
 import numpy as np
+
 from robustloc.bridges.messages import Diagnostics, Estimate, Plan
+from robustloc.errors import InputError, RobustlocError
 from robustloc.graphs.estimator import make_estimator
 from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
 from robustloc.service.api import ServiceApi
@@ -33,9 +35,7 @@ from robustloc.service.config import ServiceConfig
 from robustloc.service.intake import BearingIntake
 from robustloc.service.journal import Journal
 from robustloc.service.recovery import Recovery, apply_event, estimator_config
-from robustloc.service.vehicles import Link, M, Mission, Phase, VehicleControl, VehicleState
-
-from robustloc.errors import InputError, RobustlocError
+from robustloc.service.vehicles import Control, Link, M, Mission, Phase, VehicleControl, VehicleState
 
 log = logging.getLogger(__name__)
 
@@ -194,7 +194,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         return self.config.arrival_tolerance or 0.1 * self._step()
 
     def _can_plan(self, vs: VehicleState, now: float) -> bool:
-        return (vs.phase == Phase.IDLE and vs.link == Link.READY and self.mission == Mission.RUNNING and bool(vs.telemetry)
+        return (vs.phase == Phase.IDLE and vs.link == Link.READY and vs.control == Control.SERVICE
+                and self.mission == Mission.RUNNING and bool(vs.telemetry)
                 and self._looked(vs, now))
 
     def _looked(self, vs: VehicleState, now: float, staged: bool = False) -> bool:

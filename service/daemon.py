@@ -31,15 +31,15 @@ from typing import Any
 
 import zenoh
 import zenoh.ext
+
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import SigningConfig, load_key
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.errors import RobustlocError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.journal import Journal, JournalError
-
-from robustloc.errors import RobustlocError
 
 log = logging.getLogger(__name__)
 
@@ -293,6 +293,8 @@ class Service:
                 # inputs first: the snapshot waits for a quiet moment (at most SNAPSHOT_AGE s)
                 if self._queue.empty() or time.monotonic() - self._refreshed > SNAPSHOT_AGE:
                     self._refresh_snapshots()
+            core.shutdown()   # stopping: leave no vehicle driving with nobody watching
+            self._refresh_snapshots()
         except BaseException as exc:  # noqa: BLE001 - reported, then the heartbeat stops
             self.error = exc
             log.exception("service worker died: %s", exc)

@@ -7,7 +7,8 @@ rebuild the graph (:func:`robustloc.service.recovery.replay_events`).
 
 Table ``events(seq INTEGER PRIMARY KEY, kind TEXT, vehicle INTEGER, payload TEXT (JSON),
 wall REAL)``; kinds: ``config``, ``vehicle``, ``odometry``, ``bearing``, ``update`` (the estimator
-ran one update over the events since the previous one), ``plan``, ``mission``.
+ran one update over the events since the previous one), ``plan``, ``mission``, ``control`` (a
+vehicle paused by its operator, or resumed).
 Bursts are group-committed (:meth:`Journal.append_many`: one transaction, one fsync).
 
 The database is written by the journal's own writer *process*
@@ -39,14 +40,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHEMA, frame, write_all
-
 from robustloc.errors import ConfigError, RobustlocError
+from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHEMA, frame, write_all
 
 __all__ = ["KINDS", "SCHEMA", "INSERT", "ONE_STATEMENT", "Journal", "JournalError", "JournalEvent", "Durable",
            "open_existing"]
 
-KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission")
+KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission", "control")
 WRITER = Path(__file__).with_name("journal_writer.py")
 OPEN_TIMEOUT = 30.0     # s for the writer process to start and open the database
 CLOSE_TIMEOUT = 30.0    # s for it to checkpoint and exit

@@ -14,12 +14,11 @@ from __future__ import annotations
 import logging
 
 from robustloc.bridges.messages import Plan
+from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
 from robustloc.service.config import RUNTIME_KEYS, ServiceConfig
 from robustloc.service.journal import JournalEvent
-from robustloc.service.vehicles import Mission, Phase, VehicleState
-
-from robustloc.errors import ConfigError, InputError
+from robustloc.service.vehicles import Control, Mission, Phase, VehicleState
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +102,11 @@ class Recovery:
                     self.config = self.config.with_changes(known, runtime_only=True)
                 except ConfigError as exc:
                     log.warning("journal config event %d ignored: %s", ev.seq, exc)
+                continue
+            if ev.kind == "control":
+                vs = self.vehicles.get(ev.vehicle)
+                if vs is not None:
+                    vs.control, vs.control_reason = Control(p["control"]), p.get("reason", "")
                 continue
             if ev.kind == "mission":
                 self.mission, self.mission_reason = Mission(p["state"]), p.get("reason", "")

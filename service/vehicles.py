@@ -15,8 +15,18 @@ Step of a vehicle (:class:`Phase`)::
     tolerance) -> completing (its bearing is staged) -> idle (the update took it; plan the
     next step) ... -> done (step or covariance budget met); out (rebooted)
 
+Control (:class:`Control`): the ground station always wins. A mode change, disarm or
+failsafe of a ready vehicle that the service did not command puts that vehicle in
+``paused-by-operator`` at once: journaled, counted, shown on ``service/mission`` and
+``service/health``; from then on the service sends it nothing (no mode, no arm, no
+target) until ``{"command": "resume", "vehicle": N}``. The one configured exception,
+``auto_resume_after_own_failsafe``, applies only to a vehicle whose heartbeat the service
+had lost: the failsafe was then most likely the service's own link's.
+
 Mission (:class:`Mission`): idle -> running <-> paused; -> stopped; -> completed. Every
-mission transition is journaled with its cause (:meth:`VehicleControl._set_mission`).
+mission transition is journaled with its cause (:meth:`VehicleControl._set_mission`);
+on completed and stopped, and on shutdown while running, each vehicle the service
+controls gets the ``on_complete`` action (hold, disarm, rtl or none).
 """
 
 from __future__ import annotations
@@ -30,9 +40,12 @@ from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
 from robustloc.bridges import autopilot
 from robustloc.bridges.autopilot import (
     GUIDED,
+    HOLD,
+    RTL,
     Arm,
     Attitude,
     CommandAck,
@@ -74,6 +87,13 @@ class Phase(enum.StrEnum):
     OUT = "out"
 
 
+class Control(enum.StrEnum):
+    """Who drives a vehicle: the service, or a human at a ground station (who always wins)."""
+
+    SERVICE = "service"
+    OPERATOR = "paused-by-operator"
+
+
 class Mission(enum.StrEnum):
     """The mission's state (journaled on every transition)."""
 
@@ -89,6 +109,8 @@ class VehicleState:
     vehicle: int
     link: Link = Link.WAITING
     phase: Phase = Phase.IDLE
+    control: Control = Control.SERVICE
+    control_reason: str = ""
     hb_wall: float | None = None
     mode: int | None = None
     armed: bool = False
@@ -105,6 +127,8 @@ class VehicleState:
     arrival_time: float | None = None
     arrival_wall: float = 0.0
     ready_wall: float = 0.0          # wall when the link last became ready
+    commanded: bool = False          # the service has had it ready (GUIDED, armed) since it started
+    back_wall: float | None = None   # wall when its heartbeat last came back after a loss
     bearings_used: int = 0           # its bearings the estimator took (its first look is one)
     steps: int = 0
     last_bearing_time: float = -math.inf
@@ -159,7 +183,8 @@ class VehicleState:
 
     def to_dict(self, now: float) -> dict[str, Any]:
         return {
-            "link": self.link, "phase": self.phase, "mode": self.mode, "armed": self.armed,
+            "link": self.link, "phase": self.phase, "control": self.control, "control_reason": self.control_reason,
+            "mode": self.mode, "armed": self.armed,
             "heartbeat_age": None if self.hb_wall is None else round(now - self.hb_wall, 3),
             "steps": self.steps, "target": self.target, "heading": self.heading,
             "position": list(self.telemetry[-1][1:]) if self.telemetry else None,
@@ -206,22 +231,32 @@ class VehicleControl:
         vs.hb_wall = now
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
+        guided = vs.mode == GUIDED and vs.armed
         if vs.link in (Link.WAITING, Link.LOST):
-            log.info("vehicle %d heartbeat %s", vehicle, "back" if vs.link == Link.LOST else "seen")
-            if vs.link == Link.LOST:
+            back = vs.link == Link.LOST
+            log.info("vehicle %d heartbeat %s", vehicle, "back" if back else "seen")
+            if back:
                 self.counters["vehicle.heartbeat_back"] += 1
             # after a lost link, or a restart of ours with its telemetry restored from the
             # journal, the vehicle may have rebooted meanwhile: see its clock go on first
             vs.clock_checked = not (vs.telemetry or vs.pose_times)
             vs.link = Link.CONFIGURING
+            if back:
+                vs.back_wall = now
+        if vs.commanded and not guided and vs.link in (Link.READY, Link.CONFIGURING) \
+                and self.mission in (Mission.RUNNING, Mission.PAUSED):
+            # the service did not command this: a pilot, a ground station, a failsafe, a reboot.
+            # Seen just after the link came back (heartbeats of the outage arrive first), it is
+            # most likely the vehicle's failsafe for the service's own lost link.
+            own = vs.back_wall is not None and now - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
+            if vs.link == Link.READY:
+                log.warning("vehicle %d left GUIDED/armed (mode %s armed %s)", vehicle, vs.mode, vs.armed)
+                vs.link = Link.CONFIGURING
+                vs.clock_checked = not (vs.telemetry or vs.pose_times)
+            if not (own and self.config.auto_resume_after_own_failsafe):
+                self._operator_takeover(vs, f"left GUIDED/armed (mode {vs.mode}, armed {vs.armed}) without a "
+                                            "command of the service" + (" while its link was lost" if own else ""))
         if vs.link == Link.CONFIGURING:
-            self._configure(vs, now)
-        elif vs.link == Link.READY and (vs.mode != GUIDED or not vs.armed):
-            log.warning("vehicle %d left GUIDED/armed (mode %s armed %s)", vehicle, vs.mode, vs.armed)
-            vs.link = Link.CONFIGURING
-            # a failsafe, a pilot, or a reboot: set GUIDED and arm again only once a
-            # telemetry sample shows the vehicle's clock went on (after a reboot it does not)
-            vs.clock_checked = not (vs.telemetry or vs.pose_times)
             self._configure(vs, now)
 
     def _on_position(self, vs: VehicleState, pos: LocalPosition, now: float) -> None:
@@ -306,13 +341,17 @@ class VehicleControl:
                 self._check_completion()
 
     def _configure(self, vs: VehicleState, now: float) -> None:
+        """Toward GUIDED and armed: observe, and command only a vehicle the service
+        controls while the mission runs (a ground station's choice stands otherwise)."""
         if not vs.clock_checked:
             return   # until a telemetry sample in order (:meth:`handle_mavlink`)
-        if vs.mode == GUIDED and vs.armed:
-            vs.link, vs.ready_wall = Link.READY, now
+        if vs.mode == GUIDED and vs.armed and vs.control == Control.SERVICE:
+            vs.link, vs.ready_wall, vs.commanded = Link.READY, now, True
             log.info("vehicle %d ready (GUIDED, armed)", vs.vehicle)
             if self.mission == Mission.RUNNING:
                 self._resume_vehicle(vs, now)
+            return
+        if vs.control != Control.SERVICE or self.mission != Mission.RUNNING:
             return
         if now - vs.last_command_wall < self.config.command_retry:
             return
@@ -358,13 +397,62 @@ class VehicleControl:
             self._set_mission(Mission.COMPLETED, f"step budget met: {self.config.max_steps} steps per vehicle"
                               + (f" (vehicles {out} rebooted and left)" if out else ""))
 
-    def _set_mission(self, state: str, reason: str) -> None:
-        self.journal.append("mission", {"state": state, "reason": reason})
+    def _set_mission(self, state: Mission, reason: str) -> None:
+        ending = state in (Mission.COMPLETED, Mission.STOPPED) and self.mission in (Mission.RUNNING, Mission.PAUSED)
+        event = {"state": state, "reason": reason}
+        if ending:
+            event["on_complete"] = self.config.on_complete
+        self.journal.append("mission", event)
         self.mission, self.mission_reason = state, reason
         log.info("mission %s: %s", state, reason)
+        if ending:
+            self._end_of_mission(reason)
+
+    def _end_of_mission(self, reason: str) -> None:
+        """The ``on_complete`` action to each vehicle the service controls and can reach."""
+        action = self.config.on_complete
+        cmd = {"hold": SetMode(HOLD), "disarm": Arm(False), "rtl": SetMode(RTL)}.get(action)
+        if cmd is None:
+            return
+        for vs in self.vehicles.values():
+            if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING):
+                self.counters[f"command.on_complete_{action}"] += 1
+                log.info("vehicle %d: %s (%s)", vs.vehicle, action, reason)
+                self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd))
+        self.out.commands_sent()
+
+    def shutdown(self) -> None:
+        """The service is stopping (SIGTERM, Ctrl-C): a running mission's vehicles get the
+        ``on_complete`` action, so none is left driving toward a target with nobody
+        watching; the mission stays running in the journal and a restart resumes it."""
+        if self.mission in (Mission.RUNNING, Mission.PAUSED):
+            self._end_of_mission("service shutting down")
+
+    def _operator_takeover(self, vs: VehicleState, reason: str) -> None:
+        """A ground station took ``vs`` over: stop commanding it at once (journaled)."""
+        if vs.control == Control.OPERATOR:
+            return
+        vs.control, vs.control_reason = Control.OPERATOR, reason
+        self.counters["vehicle.paused_by_operator"] += 1
+        self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": reason},
+                            vehicle=vs.vehicle)
+        self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "
+                               f'{{"command": "resume", "vehicle": {vs.vehicle}}}')
+
+    def release_operator(self, vs: VehicleState, now: float, reason: str) -> None:
+        """Hand ``vs`` back to the service (an explicit resume): journaled, then configure."""
+        vs.control, vs.control_reason = Control.SERVICE, ""
+        self.counters["vehicle.resumed"] += 1
+        self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": reason},
+                            vehicle=vs.vehicle)
+        if vs.link == Link.READY:
+            vs.link = Link.CONFIGURING
+        vs.last_command_wall = -math.inf
+        if vs.link == Link.CONFIGURING:
+            self._configure(vs, now)
 
     def _send_target(self, vs: VehicleState, now: float, resend: bool = False) -> None:
-        if vs.link != Link.READY:
+        if vs.link != Link.READY or vs.control != Control.SERVICE:
             return
         x, y = vs.target
         vs.target_wall = now

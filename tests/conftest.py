@@ -2,6 +2,7 @@
 
 - ``free_port(kind="tcp")``: an unused 127.0.0.1 port (tcp or udp).
 - ``wait_until(predicate, timeout)``: poll a condition with a deadline (no fixed sleeps).
+- ``query_json(session, key, payload)``: a Zenoh get with a JSON payload, its first reply decoded.
 - ``zenoh_pair`` fixture: two real Zenoh peer sessions connected over
   ``tcp/127.0.0.1:<free port>`` with multicast scouting off; yields a ``ZenohPair``
   (``.a`` listens, ``.b`` connects, ``.endpoint`` is the locator).
@@ -39,6 +40,14 @@ def wait_until(predicate: Callable[[], Any], timeout: float = 5.0, interval: flo
         if value or time.monotonic() >= deadline:
             return value
         time.sleep(interval)
+
+
+def query_json(session: zenoh.Session, key: str, payload: dict | None = None, timeout: float = 5.0) -> dict:
+    """The first reply of a Zenoh get on ``key`` (with a JSON ``payload``), decoded from JSON."""
+    kwargs = {} if payload is None else {"payload": json.dumps(payload).encode()}
+    replies = list(session.get(key, timeout=timeout, **kwargs))
+    assert replies, f"no reply on {key}"
+    return json.loads(replies[0].ok.payload.to_bytes())
 
 
 def zenoh_config(listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> zenoh.Config:

@@ -15,12 +15,13 @@ import socket
 import threading
 import time
 
+import pytest
 import zenoh
 
-from conftest import free_port, wait_until, zenoh_config
+from conftest import free_port, query_json, wait_until, zenoh_config
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import new_mavlink
-from robustloc.service.config import ServiceConfig
+from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import load_scenario
@@ -162,14 +163,19 @@ class LinkRig:
             self.a.close()
 
 
-def test_heartbeat_lost_5s_service_stops_commanding_failsafe_holds_then_resumes(tmp_path):
+@pytest.mark.parametrize("auto_resume", [True, False])
+def test_heartbeat_lost_5s_service_stops_commanding_failsafe_holds_then_resumes(tmp_path, auto_resume):
     """A 5 s fade of the radio link (both directions): the rover's GCS failsafe (FS_GCS_ENABLE=1,
     FS_TIMEOUT 1.5 s, FS_ACTION Hold) holds it; the service marks the vehicle lost after 3 s,
-    sends no target while lost, reports it (diagnostics, health), and when the link is back
-    puts the rover in GUIDED again and finishes the mission without losing a bearing."""
+    sends no target while lost, reports it (diagnostics, health). When the link is back, with
+    ``auto_resume_after_own_failsafe`` it puts the rover in GUIDED again at once; without it
+    (the default) the vehicle is paused by its operator and stays in HOLD until the mission
+    API resumes it. Either way the mission finishes without losing a bearing."""
     steps = 10
-    rig = LinkRig(tmp_path, steps, sitl_params=(("FS_GCS_ENABLE", 1), ("FS_TIMEOUT", 1.5), ("FS_ACTION", 2)),
-                  heartbeat_timeout=3.0)
+    # no human ground station: the service's heartbeat feeds the rover's GCS failsafe (SYSID_MYGCS)
+    rig = LinkRig(tmp_path, steps, sitl_params=(("FS_GCS_ENABLE", 1), ("FS_TIMEOUT", 1.5), ("FS_ACTION", 2),
+                                                 ("SYSID_MYGCS", SERVICE_SYSTEM_ID)),
+                  heartbeat_timeout=3.0, auto_resume_after_own_failsafe=auto_resume)
     diags: list[dict] = []
     dsub = rig.b.declare_subscriber(keys.diagnostics("robustloc"), lambda s: diags.append(
         json.loads(s.payload.to_bytes())))
@@ -193,6 +199,19 @@ def test_heartbeat_lost_5s_service_stops_commanding_failsafe_holds_then_resumes(
             assert len(rig.targets) == n_targets, "the service commanded a lost vehicle"
             assert rig.sitl.state().true == held_at.true and rig.sitl.state().mode == HOLD
             rig.proxy.resume()
+            if not auto_resume:
+                assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 10)
+                n_commands = (len(rig.targets), svc.core.counters["command.set_mode"], svc.core.counters["command.arm"])
+                held = time.monotonic()
+                while time.monotonic() - held < 3.0:   # nothing may come from the service meanwhile
+                    assert rig.sitl.state().mode == HOLD
+                    assert (len(rig.targets), svc.core.counters["command.set_mode"],
+                            svc.core.counters["command.arm"]) == n_commands
+                    time.sleep(0.05)
+                assert svc.core.health(worker_alive=True)["vehicles_paused_by_operator"] == [1]
+                reply = query_json(rig.b, keys.service_queryable("robustloc", "mission"),
+                                   {"command": "resume", "vehicle": 1})
+                assert reply["ok"] and reply["mission"]["paused_by_operator"] == {}
             # heartbeats the rover sent during the stall arrive first, the oldest still saying
             # GUIDED (before its failsafe): the service may take the link as ready on one of
             # them, then sees HOLD in the next and re-configures; what must hold is that it

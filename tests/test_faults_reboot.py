@@ -167,19 +167,26 @@ def test_a_rebooted_vehicle_is_never_commanded_again_and_the_other_goes_on(tmp_p
         rig.journal.close()
 
 
-def test_a_vehicle_back_in_guided_after_a_failsafe_is_configured_once_its_clock_goes_on(tmp_path):
-    """Leaving GUIDED is not a reboot: one telemetry sample in order, and it is set to GUIDED
-    and armed again as before."""
+def test_a_vehicle_that_left_guided_is_resumed_only_on_request_and_once_its_clock_goes_on(tmp_path):
+    """Leaving GUIDED is not a reboot, and it was not the service's doing: the vehicle is
+    paused by its operator and nothing is sent to it, even once its clock is seen going on;
+    the mission API's resume for it then sets GUIDED again (DO_SET_MODE)."""
     rig = Rovers(tmp_path, vehicles=(1,))
     try:
         for _ in range(3):
             rig.step(1)
         n = len(rig.sent_to(1))
-        rig.heartbeat(1, 4, armed=True)   # HOLD (a GCS failsafe)
-        assert rig.sent_to(1)[n:] == []    # nothing until its clock is seen going on
+        rig.heartbeat(1, 4, armed=True)   # HOLD (a ground station, or a failsafe)
+        assert rig.core.vehicles[1].control == "paused-by-operator"
         rig.now += 0.1
         rig.t_ms[1] += 100
         rig.position(1)
+        for _ in range(3):
+            rig.now += 1.5
+            rig.core.tick(rig.now)
+            rig.heartbeat(1, 4, armed=True)
+        assert rig.sent_to(1)[n:] == []    # the operator's HOLD stands
+        assert rig.core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
         assert rig.sent_to(1)[n:] == ["COMMAND_LONG"]   # DO_SET_MODE GUIDED
         assert rig.out.sent[-1][1].command == mavlink2.MAV_CMD_DO_SET_MODE
     finally:
@@ -223,7 +230,7 @@ def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_p
     with Journal(tmp_path / "journal.db") as j:
         missions = [e.payload for e in j.events(("mission",))]
         journaled = {e.payload["seq"] for e in j.events(("bearing",))}
-    assert missions[-1] == {"state": "stopped", "reason": "every vehicle rebooted"}
+    assert (missions[-1]["state"], missions[-1]["reason"]) == ("stopped", "every vehicle rebooted")
     after = {seq for seq, n in readings if n == 1}
     assert after and not journaled & after     # no bearing taken after the reboot was used
 

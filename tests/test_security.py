@@ -126,7 +126,9 @@ def test_signed_mission_rejects_unsigned_wrong_key_and_replayed_commands(tmp_pat
     wire = Wire(pair.a)
     sim = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=3, lockstep=True), session=pair.a,
                       signing=SigningConfig(key_file, timestamp_file=str(tmp_path / "sitl.ts")))
-    config = ServiceConfig(vehicles=(1,), max_steps=5, journal=str(tmp_path / "journal.db"), signing_key=key_file)
+    # on_complete "none": the rover stays GUIDED and armed after the mission, for the replays below
+    config = ServiceConfig(vehicles=(1,), max_steps=5, journal=str(tmp_path / "journal.db"), signing_key=key_file,
+                           on_complete="none")
     links: list[MavlinkLink] = []
     try:
         assert wait_until(lambda: len(list(pair.a.info.peers_zid())) == 2, 10), "rogue did not connect"

@@ -32,7 +32,7 @@ from conftest import free_port, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink, new_mavlink
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
-from robustloc.service.config import ServiceConfig
+from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.vehicle import POSITION_ONLY_MASK, SitlConfig, SitlVehicle
@@ -200,7 +200,7 @@ def test_mission_over_mtls_and_peers_without_the_ca_cannot_join(tmp_path, pki):
         assert svc.wait(timeout=60), "mission over TLS did not complete"
         state = svc.core.state()
         assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: 5}
-        assert inbox.count(255) >= 5
+        assert inbox.count(SERVICE_SYSTEM_ID) >= 5
 
         # peers that must not get in: another CA (even with the service's name), no
         # certificate (mTLS), no CA (the router's certificate is not trusted), plain tcp
@@ -270,7 +270,7 @@ def test_acl_lets_only_the_service_command_the_vehicle(tmp_path, pki):
         assert svc.wait(timeout=60), "mission under ACL did not complete"
         state = svc.core.state()
         assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: 5}
-        assert inbox.count(255) >= 5
+        assert inbox.count(SERVICE_SYSTEM_ID) >= 5
         assert sim.link_stats["received"] >= 5
         # both rogues are connected over mTLS (valid certificates of the CA) ...
         assert wait_until(lambda: joined(observer) and joined(stranger), 10)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import free_port, open_zenoh_pair, wait_until
+from conftest import free_port, open_zenoh_pair, query_json, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing, Estimate, Plan
 from robustloc.errors import ConfigError
@@ -128,7 +128,8 @@ def test_restart_from_journal_continues_without_losing_a_measurement(tmp_path):
         assert 8 <= len(before) < 20
         with Service(m.config, session=pair.a) as svc2:
             restored = svc2.core.state()
-            assert restored["estimate"]["bearings"] == len(before)
+            # every journaled bearing is back (the rover, still driving, may already have added one)
+            assert restored["estimate"]["bearings"] >= len(before)
             assert svc2.wait(timeout=60)
             state = svc2.core.state()
         m.stop_sims()
@@ -147,13 +148,6 @@ def test_restart_from_journal_continues_without_losing_a_measurement(tmp_path):
     assert np.allclose(snaps[-1].source, state["estimate"]["source"], rtol=0, atol=1e-12)
 
 
-def _query(session: zenoh.Session, key: str, payload: dict | None = None) -> dict:
-    kwargs = {} if payload is None else {"payload": json.dumps(payload).encode()}
-    replies = list(session.get(key, timeout=5.0, **kwargs))
-    assert replies, f"no reply on {key}"
-    return json.loads(replies[0].ok.payload.to_bytes())
-
-
 def test_runtime_criterion_switch_and_bad_config_rejected(tmp_path):
     # guard off: its warm-up would otherwise (rightly) answer with identification-d early on
     m = Mission(tmp_path, steps=25, criterion="identification-d", guard=False)
@@ -162,18 +156,18 @@ def test_runtime_criterion_switch_and_bad_config_rejected(tmp_path):
             m.start_sims()
             assert wait_until(lambda: len(m.plans) >= 12, 30)
             # a bad value is refused with a clear error, the old value stays
-            bad = _query(m.pair.b, keys.service_queryable("robustloc", "config"), {"candidates": -3})
+            bad = query_json(m.pair.b, keys.service_queryable("robustloc", "config"), {"candidates": -3})
             assert bad["ok"] is False and "candidates" in bad["error"]
-            bad2 = _query(m.pair.b, keys.service_queryable("robustloc", "config"), {"criterion": "posterior-zz"})
+            bad2 = query_json(m.pair.b, keys.service_queryable("robustloc", "config"), {"criterion": "posterior-zz"})
             assert bad2["ok"] is False and "criterion" in bad2["error"]
-            cur = _query(m.pair.b, keys.service_queryable("robustloc", "config"))
+            cur = query_json(m.pair.b, keys.service_queryable("robustloc", "config"))
             assert cur["criterion"] == "identification-d" and cur["candidates"] == 360
-            ok = _query(m.pair.b, keys.service_queryable("robustloc", "config"), {"criterion": "uncertainty-d"})
+            ok = query_json(m.pair.b, keys.service_queryable("robustloc", "config"), {"criterion": "uncertainty-d"})
             assert ok["ok"] is True and ok["config"]["criterion"] == "uncertainty-d"
             n_switch = len(m.plans)
             assert svc.wait(timeout=60)
-            health = _query(m.pair.b, keys.service_queryable("robustloc", "health"))
-            state = _query(m.pair.b, keys.service_queryable("robustloc", "state"))
+            health = query_json(m.pair.b, keys.service_queryable("robustloc", "health"))
+            state = query_json(m.pair.b, keys.service_queryable("robustloc", "state"))
         m.stop_sims()
     finally:
         m.close()
@@ -195,7 +189,7 @@ def test_mission_pause_resume_and_bearing_rejections(tmp_path):
         with Service(m.config, session=m.pair.a) as svc:
             m.start_sims()
             assert wait_until(lambda: len(m.plans) >= 3, 30)
-            paused = _query(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})
+            paused = query_json(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})
             assert paused["mission"]["state"] == "paused"
             time.sleep(0.3)  # let an in-flight step finish
             n = len(m.plans)
@@ -210,9 +204,9 @@ def test_mission_pause_resume_and_bearing_rejections(tmp_path):
             reasons = " | ".join(r["reason"] for r in svc.core.rejections)
             assert "undecodable" in reasons and "unknown vehicle 7" in reasons
             assert "out of order" in reasons and "ahead of" in reasons
-            bad = _query(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "jump"})
+            bad = query_json(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "jump"})
             assert bad["ok"] is False
-            resumed = _query(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume"})
+            resumed = query_json(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume"})
             assert resumed["mission"]["state"] == "running"
             assert svc.wait(timeout=60)
             with Journal(tmp_path / "journal.db") as j:

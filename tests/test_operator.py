@@ -1,0 +1,196 @@
+"""A human at a ground station always wins: MAVProxy (from PyPI) alongside a running mission,
+the service over real Zenoh, the SITL rover on both; and what the service leaves the
+vehicle in when a mission ends (``on_complete``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from conftest import free_port, open_zenoh_pair, query_json, wait_until, zenoh_config
+from robustloc.bridges import keys
+from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL, RTL
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.service.journal import Journal
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+from test_sim_mavproxy import MAVPROXY, Lines
+
+PAPER = PRESETS["paper-2016"]
+HOLD_FOR = 10.0   # s an operator's choice must stand with the service running
+
+
+def _mavproxy(tmp_path: Path, port: int) -> tuple[subprocess.Popen, Lines]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(tmp_path))
+    proc = subprocess.Popen(
+        [sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{port}", f"--state-basedir={tmp_path}",
+         "--default-modules=mode,arm,cmdlong,misc"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path)
+    return proc, Lines(proc.stdout)
+
+
+def _say(proc: subprocess.Popen, line: str) -> None:
+    proc.stdin.write(line + "\n")
+    proc.stdin.flush()
+
+
+def _commands(svc: Service) -> tuple[int, int, int, int]:
+    c = svc.core.counters
+    return c["command.set_mode"], c["command.arm"], c["command.target"], c["command.target_resent"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+@pytest.mark.parametrize("operator", ["mode HOLD", "disarm", "mode MANUAL"])
+def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, operator):
+    port = free_port("udp")
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, journal=str(tmp_path / "j.db"))
+    sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=8, lockstep=False, udp=(f"udpout:127.0.0.1:{port}",)),
+                       session=pair.b)
+    proc, out = _mavproxy(tmp_path, port)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30), "the mission did not start"
+            _say(proc, operator)
+            assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 10), \
+                "\n".join(out.lines[-20:])
+            rover = sitl.state()
+            want_mode = {"mode HOLD": HOLD, "mode MANUAL": MANUAL, "disarm": rover.mode}[operator]
+            assert rover.mode == want_mode and rover.armed == (operator != "disarm")
+            sent, steps = _commands(svc), svc.core.vehicles[1].steps
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < HOLD_FOR:   # the operator's choice stands, nothing from the service
+                rover = sitl.state()
+                assert rover.mode == want_mode and rover.armed == (operator != "disarm"), rover
+                assert _commands(svc) == sent
+                time.sleep(0.05)
+            assert svc.core.vehicles[1].steps == steps
+            mission = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "status"})
+            assert mission["mission"]["paused_by_operator"] == {"1": svc.core.vehicles[1].control_reason}
+            health = query_json(pair.b, keys.service_queryable("robustloc", "health"))
+            assert health["vehicles_paused_by_operator"] == [1] and health["paused_by_operator"] == 1
+            # a resume without the vehicle leaves the operator's vehicle alone
+            assert query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume"})["ok"]
+            assert svc.core.vehicles[1].control == "paused-by-operator"
+            # the explicit resume hands it back: GUIDED, armed, and the mission goes on
+            reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
+            assert reply["ok"] and reply["mission"]["paused_by_operator"] == {}
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= steps + 3, 30)
+            assert sitl.state().mode == GUIDED and sitl.state().armed
+    finally:
+        proc.stdin.close()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        pair.b.close()
+        pair.a.close()
+    with Journal(config.journal) as j:
+        control = [e.payload["control"] for e in j.events(("control",))]
+    assert control == ["paused-by-operator", "service"]
+
+
+@pytest.mark.slow
+def test_a_pause_from_the_api_stops_all_commanding(tmp_path):
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, journal=str(tmp_path / "j.db"))
+    sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=9, lockstep=False), session=pair.b)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30)
+            assert query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})["ok"]
+            sent = _commands(svc)
+            # the rover arrives at its last target and holds there; an operator's HOLD then stands
+            sitl.rover.set_mode(HOLD)
+            assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 5)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 3.0:
+                assert _commands(svc) == sent and sitl.state().mode == HOLD
+                time.sleep(0.05)
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def _mission_state(journal: Path) -> str | None:
+    """The journal's last mission state, read-only beside the running service."""
+    try:
+        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
+            row = db.execute("SELECT payload FROM events WHERE kind='mission' ORDER BY seq DESC LIMIT 1").fetchone()
+    except sqlite3.Error:
+        return None
+    return json.loads(row[0])["state"] if row else None
+
+
+def _finished(tmp_path: Path, on_complete: str, end: str):
+    """A short mission ended by ``end`` ("complete", "stop"); the rover's state after it."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=3 if end == "complete" else 400, candidates=36,
+                           journal=str(tmp_path / f"{on_complete}-{end}.db"), on_complete=on_complete)
+    sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=10, lockstep=True), session=pair.b)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            if end == "stop":
+                assert wait_until(lambda: svc.core.vehicles[1].steps >= 2, 30)
+                assert query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "stop"})["ok"]
+            assert svc.wait(timeout=60)
+            want = {"hold": lambda r: r.mode == HOLD and r.armed, "disarm": lambda r: not r.armed,
+                    "rtl": lambda r: r.mode == RTL, "none": lambda r: r.mode == GUIDED and r.armed}[on_complete]
+            ok = wait_until(lambda: want(sitl.state()), 5)
+            rover = sitl.state()
+    finally:
+        pair.b.close()
+        pair.a.close()
+    return ok, rover
+
+
+@pytest.mark.parametrize("on_complete", ["hold", "disarm", "rtl", "none"])
+@pytest.mark.parametrize("end", ["complete", "stop"])
+def test_on_complete_leaves_the_vehicle_as_configured(tmp_path, on_complete, end):
+    ok, rover = _finished(tmp_path, on_complete, end)
+    assert ok, (on_complete, end, rover)
+
+
+def test_sigterm_while_running_holds_the_vehicle_and_a_restart_resumes(tmp_path):
+    """``robustloc serve`` (a real process) killed with SIGTERM mid-mission: the rover is
+    held (the default ``on_complete``), the journal still says running, and a new service on
+    the same journal takes the rover back to GUIDED and finishes."""
+    pair_port = free_port()
+    session = zenoh.open(zenoh_config(listen=(f"tcp/127.0.0.1:{pair_port}",)))
+    cfg = tmp_path / "service.toml"
+    journal = tmp_path / "j.db"
+    cfg.write_text(f'[service]\njournal = "{journal}"\nmax_steps = 12\ncandidates = 36\n'
+                   f'[zenoh]\nconnect = ["tcp/127.0.0.1:{pair_port}"]\n')
+    sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=12, lockstep=False), session=session)
+    serve = [sys.executable, "-m", "robustloc.cli", "serve", "--config", str(cfg)]
+    try:
+        with sitl:
+            proc = subprocess.Popen(serve, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            assert wait_until(lambda: sitl.state().legs_completed >= 3, 60), proc.stderr.read1().decode()
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=30) == 0
+            assert wait_until(lambda: sitl.state().mode == HOLD, 5), sitl.state()
+            assert _mission_state(journal) == "running"
+            proc = subprocess.Popen(serve, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            try:
+                assert wait_until(lambda: sitl.state().mode == GUIDED and sitl.state().armed, 30)
+                assert wait_until(lambda: _mission_state(journal) == "completed", 90)
+                assert wait_until(lambda: sitl.state().mode == HOLD, 5)   # on_complete at the end
+            finally:
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
+                    proc.wait(timeout=30)
+    finally:
+        session.close()
