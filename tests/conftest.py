@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+import sqlite3
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -48,6 +49,18 @@ def query_json(session: zenoh.Session, key: str, payload: dict | None = None, ti
     replies = list(session.get(key, timeout=timeout, **kwargs))
     assert replies, f"no reply on {key}"
     return json.loads(replies[0].ok.payload.to_bytes())
+
+
+def journal_mission_state(journal) -> str | None:
+    """The last mission state in a journal file, read-only beside the service writing it."""
+    if not os.path.exists(journal):
+        return None
+    try:
+        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
+            row = db.execute("SELECT payload FROM events WHERE kind='mission' ORDER BY seq DESC LIMIT 1").fetchone()
+    except sqlite3.Error:
+        return None
+    return json.loads(row[0])["state"] if row else None
 
 
 def zenoh_config(listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> zenoh.Config:

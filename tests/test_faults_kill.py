@@ -18,7 +18,6 @@ import json
 import os
 import random
 import signal
-import sqlite3
 import subprocess
 import sys
 import threading
@@ -27,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from conftest import free_port, wait_until, zenoh_config
+from conftest import free_port, journal_mission_state, wait_until, zenoh_config
 from robustloc.bridges import keys
 from robustloc.service.config import ServiceConfig
 from robustloc.service.recovery import replay_events
@@ -40,17 +39,6 @@ import zenoh
 PAPER = load_scenario("paper-2016")
 STEPS = 14
 SEED = 11
-
-
-def _mission_state(journal: Path) -> str | None:
-    if not journal.exists():
-        return None
-    try:
-        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
-            row = db.execute("SELECT payload FROM events WHERE kind='mission' ORDER BY seq DESC LIMIT 1").fetchone()
-    except sqlite3.Error:
-        return None
-    return json.loads(row[0])["state"] if row else None
 
 
 class Run:
@@ -86,7 +74,7 @@ class Run:
             self.kills += 1
 
     def wait_completed(self, timeout: float) -> bool:
-        return bool(wait_until(lambda: _mission_state(self.journal) == "completed", timeout, interval=0.05))
+        return bool(wait_until(lambda: journal_mission_state(self.journal) == "completed", timeout, interval=0.05))
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import time
 
-import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from conftest import wait_until

@@ -24,7 +24,7 @@ from conftest import open_zenoh_pair, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink, new_mavlink
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import MODES, Rover, SitlConfig, SitlVehicle
+from robustloc.sim.vehicle import Rover, SitlConfig, SitlVehicle
 
 from test_fuzz_service import BATCH, CI_INPUTS, TALLY
 

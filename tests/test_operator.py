@@ -4,10 +4,8 @@ vehicle in when a mission ends (``on_complete``)."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
@@ -16,7 +14,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from conftest import free_port, open_zenoh_pair, query_json, wait_until, zenoh_config
+from conftest import free_port, journal_mission_state, open_zenoh_pair, query_json, wait_until, zenoh_config
 from robustloc.bridges import keys
 from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL, RTL
 from robustloc.service.config import ServiceConfig
@@ -124,16 +122,6 @@ def test_a_pause_from_the_api_stops_all_commanding(tmp_path):
         pair.a.close()
 
 
-def _mission_state(journal: Path) -> str | None:
-    """The journal's last mission state, read-only beside the running service."""
-    try:
-        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
-            row = db.execute("SELECT payload FROM events WHERE kind='mission' ORDER BY seq DESC LIMIT 1").fetchone()
-    except sqlite3.Error:
-        return None
-    return json.loads(row[0])["state"] if row else None
-
-
 def _finished(tmp_path: Path, on_complete: str, end: str):
     """A short mission ended by ``end`` ("complete", "stop"); the rover's state after it."""
     pair = open_zenoh_pair()
@@ -182,11 +170,11 @@ def test_sigterm_while_running_holds_the_vehicle_and_a_restart_resumes(tmp_path)
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(timeout=30) == 0
             assert wait_until(lambda: sitl.state().mode == HOLD, 5), sitl.state()
-            assert _mission_state(journal) == "running"
+            assert journal_mission_state(journal) == "running"
             proc = subprocess.Popen(serve, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             try:
                 assert wait_until(lambda: sitl.state().mode == GUIDED and sitl.state().armed, 30)
-                assert wait_until(lambda: _mission_state(journal) == "completed", 90)
+                assert wait_until(lambda: journal_mission_state(journal) == "completed", 90)
                 assert wait_until(lambda: sitl.state().mode == HOLD, 5)   # on_complete at the end
             finally:
                 if proc.poll() is None:

@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from robustloc.bridges.messages import Bearing
 from robustloc.errors import ConfigError, InputError
-from robustloc.graphs.estimator import EstimatorConfig, GraphEstimator
+from robustloc.graphs.estimator import EstimatorConfig
 from robustloc.graphs.models import MotionNoise, azimuth
 from robustloc.graphs.policy import (
     BASELINES,

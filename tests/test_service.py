@@ -8,13 +8,11 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 
 from conftest import free_port, open_zenoh_pair, query_json, wait_until
 from robustloc.bridges import keys
