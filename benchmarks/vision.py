@@ -20,9 +20,11 @@ import time
 import cv2
 import numpy as np
 
+from robustloc.bridges.camera import Equirectangular360, Pinhole
+from robustloc.bridges.detector import detect_source
+from robustloc.bridges.frames import FrameMeta, decode_frame, encode_frame
 from robustloc.bridges.messages import wrap_angle
-from robustloc.bridges.vision import (Equirectangular360, FrameMeta, Pinhole, decode_frame, detect_source,
-                                      encode_frame, render_frame)
+from robustloc.sim.render import render_frame
 
 
 def measure(camera, encoding: str, frames: int, seed: int) -> dict:

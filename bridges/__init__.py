@@ -6,7 +6,10 @@
 - :mod:`~robustloc.bridges.mavlink_link`: MavlinkLink, MAVLink 2 over Zenoh, one raw frame per sample.
 - :mod:`~robustloc.bridges.signing`: MAVLink 2 signing (key file 0600, persisted timestamp).
 - :mod:`~robustloc.bridges.router`: UdpRouter, Zenoh <-> UDP/TCP (MAVProxy, QGroundControl, ArduPilot SITL).
-- :mod:`~robustloc.bridges.vision`: camera models, frame renderer, OpenCV detector, VisionBridge.
+- :mod:`~robustloc.bridges.camera`: camera models (pixel column <-> azimuth).
+- :mod:`~robustloc.bridges.frames`: camera frame wire format (FrameMeta, encode_frame, decode_frame).
+- :mod:`~robustloc.bridges.detector`: OpenCV source detector (detect_source).
+- :mod:`~robustloc.bridges.vision`: VisionBridge, camera frames -> bearings over Zenoh.
 
 Depends on pymavlink, zenoh, cv2 and numpy only; never on graphs, sim or service.
 Submodules are imported on demand so ``import robustloc.bridges.messages`` does not load OpenCV.

@@ -54,7 +54,7 @@ def bearing(prefix: str, vehicle: int) -> str:
 
 
 def camera(prefix: str, vehicle: int) -> str:
-    """Encoded camera frames (see :func:`robustloc.bridges.vision.encode_frame`)."""
+    """Encoded camera frames (see :func:`robustloc.bridges.frames.encode_frame`)."""
     return f"{vehicle_root(prefix, vehicle)}/camera"
 
 

@@ -23,8 +23,12 @@ from typing import Any
 
 import numpy as np
 
+from robustloc.bridges.camera import Equirectangular360
+from robustloc.bridges.frames import FrameMeta, encode_frame
+from robustloc.bridges.messages import Bearing
 from robustloc.errors import InputError
 from robustloc.graphs.models import BearingNoise, azimuth, wrap_angle
+from robustloc.sim.render import render_frame
 
 logger = logging.getLogger(__name__)
 
@@ -55,8 +59,6 @@ class BearingReading:
 
     def to_message(self) -> Any:
         """The wire message (:class:`robustloc.bridges.messages.Bearing`), without the truth."""
-        from robustloc.bridges.messages import Bearing
-
         # the wire demands sigma > 0: an error-free sensor (bound 0) reports a tiny sigma
         return Bearing(vehicle=self.vehicle, time=self.time, azimuth=self.azimuth, frame=self.frame,
                        sigma=max(self.sigma, MIN_SIGMA), sensor=self.sensor, seq=self.seq)
@@ -108,21 +110,18 @@ class Goniometer:
 
 
 class CameraSensor:
-    """Renders frames of the source with the bridges' renderer from the true geometry.
+    """Renders frames of the source (:func:`robustloc.sim.render.render_frame`) from the true geometry.
 
     The picture shows the source at the true bearing plus the scenario's
     bearing error (the vision bridge measures it back), in the scenario's
     frame: ``body`` (azimuth 0 = the robot's heading) or ``world`` (a north-up
-    panorama). ``model``: a camera model of :mod:`robustloc.bridges.vision`
+    panorama). ``model``: a camera model of :mod:`robustloc.bridges.camera`
     (``Equirectangular360()`` by default). The header's ``heading`` is the robot's
     believed heading (what it would report), rad, world frame.
     """
 
     def __init__(self, source, frame: str, rng: np.random.Generator, model: Any = None) -> None:
-        from robustloc.bridges import vision
-
-        self._vision = vision
-        self.model = model if model is not None else vision.Equirectangular360()
+        self.model = model if model is not None else Equirectangular360()
         self._gonio = Goniometer(source, frame, rng)
         self._rng = rng
 
@@ -130,8 +129,7 @@ class CameraSensor:
                 reported_heading: float | None = None) -> tuple[BearingReading, bytes]:
         """(the reading the picture shows, encoded frame bytes) at the true pose."""
         reading = self._gonio.measure(vehicle, time, position, heading, noise)
-        image = self._vision.render_frame(reading.azimuth, self.model, self._rng)
-        meta = self._vision.FrameMeta(time=float(time), vehicle=vehicle, camera=self.model, frame=reading.frame,
-                                      heading=None if reported_heading is None else float(reported_heading),
-                                      seq=reading.seq)
-        return reading, self._vision.encode_frame(image, meta)
+        image = render_frame(reading.azimuth, self.model, self._rng)
+        meta = FrameMeta(time=float(time), vehicle=vehicle, camera=self.model, frame=reading.frame,
+                         heading=None if reported_heading is None else float(reported_heading), seq=reading.seq)
+        return reading, encode_frame(image, meta)

@@ -12,11 +12,12 @@ from conftest import wait_until
 
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing, Diagnostics, wrap_angle
-from robustloc.bridges.vision import (
-    NO_BLOB, SEVERAL_BLOBS, Equirectangular360, FrameError, FrameMeta, Pinhole, VisionBridge, VisionSettings,
-    camera_from_dict, decode_frame, detect_source, encode_frame, render_frame,
-)
+from robustloc.bridges.camera import Equirectangular360, Pinhole
+from robustloc.bridges.detector import NO_BLOB, SEVERAL_BLOBS, detect_source
+from robustloc.bridges.frames import FrameError, FrameMeta, camera_from_dict, decode_frame, encode_frame
+from robustloc.bridges.vision import VisionBridge, VisionSettings
 from robustloc.errors import InputError
+from robustloc.sim.render import render_frame
 
 EQUI = Equirectangular360(640, 480)
 PINHOLE = Pinhole(640, 480, 90.0)

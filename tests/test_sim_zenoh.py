@@ -10,7 +10,9 @@ import queue
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from robustloc.bridges import keys, vision
+from robustloc.bridges import keys
+from robustloc.bridges.detector import detect_source
+from robustloc.bridges.frames import decode_frame
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
 from robustloc.sim.scenarios import PRESETS
@@ -49,7 +51,7 @@ def test_gcs_link_drives_rover_and_bearing_arrives(zenoh_pair):
         assert _command(link, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
         # arming takes the first look: a bearing (and a frame) at the start pose
         assert Bearing.from_bytes(_get(bearings, 'arming bearing', sitl)).time == 0.0
-        assert vision.decode_frame(_get(frames, 'arming frame', sitl))[1].time == 0.0
+        assert decode_frame(_get(frames, 'arming frame', sitl))[1].time == 0.0
         link.send(link.mav.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
                                                                 0.01, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
         pos = link.recv_match("LOCAL_POSITION_NED", timeout=5, condition=lambda m: abs(m.x - 0.01) < 1e-6)
@@ -61,9 +63,9 @@ def test_gcs_link_drives_rover_and_bearing_arrives(zenoh_pair):
         # the source (0, 1) is east of the robot: azimuth near +90 deg, within the 10 deg bound
         assert abs(b.azimuth - math.pi / 2) < math.radians(10.0) + math.radians(1.0)
 
-        image, meta = vision.decode_frame(_get(frames, 'camera frame', sitl))
+        image, meta = decode_frame(_get(frames, 'camera frame', sitl))
         assert meta.vehicle == 1 and meta.time == pytest.approx(b.time)
-        det = vision.detect_source(image, meta.camera)
+        det = detect_source(image, meta.camera)
         assert det.ok and abs(det.azimuth - math.pi / 2) < math.radians(12.0)
 
         records = []
