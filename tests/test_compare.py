@@ -11,8 +11,9 @@ import pytest
 
 from robustloc.cli import main as cli_main
 from robustloc.errors import ConfigError
-from robustloc.sim.compare import bootstrap_ci, checkpoints, compare
+from robustloc.sim.compare import compare
 from robustloc.sim.compare_run import COLUMNS, RunSpec, crlb_of_path, crlb_sqrt_trace, simulate_run
+from robustloc.sim.report import bootstrap_ci, checkpoints
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
