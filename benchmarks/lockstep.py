@@ -28,7 +28,7 @@ from robustloc.service.demo import free_tcp_port
 from robustloc.service.journal import Journal
 from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 
 def served(scenario_name: str, rule: str, seed: int, run: int, steps: int, tmp: Path) -> tuple[list[float], list[float]]:

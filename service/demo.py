@@ -95,7 +95,7 @@ class DemoResult:
 
 def run_demo_mission(opts: DemoOptions) -> DemoResult:
     from robustloc.sim.scenarios import load_scenario
-    from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+    from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
     scenario = load_scenario(opts.scenario)
     opts.out.mkdir(parents=True, exist_ok=True)

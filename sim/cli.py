@@ -11,7 +11,7 @@ from typing import Any
 
 from robustloc.errors import ConfigError
 from robustloc.sim.scenarios import PRESETS, load_scenario
-from robustloc.sim.vehicle import LOCKSTEP_TICK_US, SitlConfig, SitlVehicle
+from robustloc.sim.sitl import LOCKSTEP_TICK_US, SitlConfig, SitlVehicle
 
 logger = logging.getLogger(__name__)
 

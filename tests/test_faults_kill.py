@@ -33,7 +33,7 @@ from robustloc.service.config import ServiceConfig
 from robustloc.service.core import replay_events
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 import zenoh
 

@@ -23,8 +23,9 @@ from robustloc.bridges.mavlink_link import new_mavlink
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
+from robustloc.sim.ardupilot import GUIDED, HOLD
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import HOLD, GUIDED, SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 PAPER = load_scenario("paper-2016")
 

@@ -20,7 +20,7 @@ from robustloc.service.config import ServiceConfig
 from robustloc.service.core import REBOOT_CONFIRM, ServiceCore
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
-from robustloc.sim.vehicle import GUIDED
+from robustloc.sim.ardupilot import GUIDED
 from test_faults_link import LinkRig
 from test_fuzz_service import FakeOutputs
 

@@ -23,8 +23,10 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from conftest import open_zenoh_pair, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink, new_mavlink
+from robustloc.sim.ardupilot import MODES
+from robustloc.sim.protocol import Rover
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import MODES, Rover, SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 from test_fuzz_service import BATCH, CI_INPUTS, TALLY
 

@@ -251,7 +251,7 @@ def test_lockstep_mission_through_the_service_matches_the_comparison_run(tmp_pat
     from conftest import open_zenoh_pair
     from robustloc.service.daemon import Service
     from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
-    from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+    from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
     steps, seed, run = 40, 7, 3
     config = ServiceConfig(vehicles=(1,), max_steps=steps, criterion=rule, journal=str(tmp_path / "j.db"),

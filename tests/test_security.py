@@ -34,8 +34,9 @@ from robustloc.bridges.signing import SigningConfig, generate_key_file, load_key
 from robustloc.errors import SecurityError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
+from robustloc.sim.ardupilot import GUIDED, POSITION_ONLY_MASK
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import GUIDED, POSITION_ONLY_MASK, SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 PAPER = load_scenario("paper-2016")
 ROGUE_SYSID, ROGUE_COMPID = 250, 190

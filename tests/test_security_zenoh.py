@@ -34,8 +34,9 @@ from robustloc.bridges.mavlink_link import MavlinkLink, new_mavlink
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
+from robustloc.sim.ardupilot import POSITION_ONLY_MASK
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import POSITION_ONLY_MASK, SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI")
 

@@ -14,8 +14,10 @@ from pathlib import Path
 import pytest
 from pymavlink import mavutil
 
+from robustloc.sim.ardupilot import GUIDED
+from robustloc.sim.params import default_params
 from robustloc.sim.scenarios import PRESETS
-from robustloc.sim.vehicle import GUIDED, SitlConfig, SitlVehicle, default_params
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
 

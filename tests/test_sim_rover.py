@@ -17,9 +17,11 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from robustloc.errors import ConfigError, InputError
+from robustloc.sim.ardupilot import GUIDED, HOLD, POSITION_ONLY_MASK
+from robustloc.sim.params import default_params
+from robustloc.sim.protocol import Rover
 from robustloc.sim.scenarios import PRESETS
-from robustloc.sim.vehicle import (GUIDED, HOLD, POSITION_ONLY_MASK, Rover, SitlConfig, SitlVehicle,
-                                   default_params)
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 PAPER = PRESETS["paper-2016"]
 

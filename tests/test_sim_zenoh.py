@@ -15,8 +15,9 @@ from robustloc.bridges.detector import detect_source
 from robustloc.bridges.frames import decode_frame
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
+from robustloc.sim.ardupilot import GUIDED, POSITION_ONLY_MASK
 from robustloc.sim.scenarios import PRESETS
-from robustloc.sim.vehicle import GUIDED, POSITION_ONLY_MASK, SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 
 def _command(link, command, *params, timeout: float = 3.0):

@@ -19,7 +19,7 @@ from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 PAPER = load_scenario("paper-2016")
 VEHICLES = (1, 2, 3)

@@ -1,0 +1,80 @@
+"""ArduPilot Rover's numbers as the SITL rover reports and accepts them on MAVLink.
+
+Modes (Rover/mode.h), GCS failsafe actions (Rover/defines.h), the reported firmware and
+capabilities, the one supported SET_POSITION_TARGET_LOCAL_NED use, the EKF origin
+(ArduPilot SITL's default location, CMAC; degrees and m) and the SR0_ stream groups.
+Every value is the wire value; the behaviour that uses them is in
+:mod:`robustloc.sim.protocol`, the parameters in :mod:`robustloc.sim.params`.
+"""
+
+from __future__ import annotations
+
+import enum
+
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+
+class Mode(enum.IntEnum):
+    """ArduPilot Rover custom modes: HEARTBEAT.custom_mode (pymavlink mode_mapping_rover)."""
+
+    MANUAL = 0
+    ACRO = 1
+    STEERING = 3
+    HOLD = 4
+    LOITER = 5
+    FOLLOW = 6
+    SIMPLE = 7
+    DOCK = 8
+    CIRCLE = 9
+    AUTO = 10
+    RTL = 11
+    SMART_RTL = 12
+    GUIDED = 15
+    INITIALISING = 16
+
+
+#: mode number -> name, every Rover mode
+MODES: dict[int, str] = {m.value: m.name for m in Mode}
+MODE_NUMBERS = {m.name: m.value for m in Mode}
+MANUAL, ACRO, STEERING, HOLD, LOITER, AUTO, RTL, SMART_RTL, GUIDED, INITIALISING = (
+    Mode.MANUAL, Mode.ACRO, Mode.STEERING, Mode.HOLD, Mode.LOITER, Mode.AUTO, Mode.RTL, Mode.SMART_RTL, Mode.GUIDED,
+    Mode.INITIALISING)
+
+
+class FailsafeAction(enum.IntEnum):
+    """FS_ACTION values: what the GCS failsafe does (Rover/defines.h FailsafeAction)."""
+
+    NONE = 0
+    RTL = 1
+    HOLD = 2
+    SMARTRTL = 3          # SmartRTL, else RTL
+    SMARTRTL_HOLD = 4     # SmartRTL, else Hold
+
+
+#: reported firmware: ArduRover 4.5.7 (major<<24 | minor<<16 | patch<<8 | FIRMWARE_VERSION_TYPE_OFFICIAL)
+FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | 255
+CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+
+#: SET_POSITION_TARGET_LOCAL_NED: the only supported use is "position only":
+#: x, y given (z ignored or not), velocity, acceleration, yaw and yaw rate ignored (3576 / 3580).
+POSITION_ONLY_MASK = 3580
+MAX_TARGET_M = 1e7  # m: |x|, |y| of a target beyond this are refused
+
+#: ArduPilot SITL default location (CMAC), the EKF origin and home of GLOBAL_POSITION_INT
+ORIGIN_LAT, ORIGIN_LON, ORIGIN_ALT_M = -35.363261, 149.165230, 584.0
+EARTH_RADIUS_M = 6378137.0
+
+STREAM_PARAMS = {  # SRx_ stream rate parameter -> messages (ArduPilot stream groups)
+    "SR0_EXT_STAT": ("SYS_STATUS", "SYSTEM_TIME"),
+    "SR0_POSITION": ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"),
+    "SR0_EXTRA1": ("ATTITUDE",),
+}
+DATA_STREAMS = {  # REQUEST_DATA_STREAM stream id -> SRx_ parameter
+    M.MAV_DATA_STREAM_EXTENDED_STATUS: "SR0_EXT_STAT",
+    M.MAV_DATA_STREAM_POSITION: "SR0_POSITION",
+    M.MAV_DATA_STREAM_EXTRA1: "SR0_EXTRA1",
+}
+#: messages whose interval a GCS may set or query
+STREAMABLE = ("HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE")

@@ -1,0 +1,523 @@
+"""The SITL rover's ArduPilot behaviour: what it answers on MAVLink 2 and when.
+
+:class:`Rover` is the vehicle as a ground station sees it: modes (:class:`Mode`; every
+change goes through :meth:`Rover.set_mode`), arming, the GCS failsafe, reboot, the
+command and guided-target handlers, the parameter protocol, and when telemetry goes out
+(how each message is built and the stream schedule: :mod:`robustloc.sim.telemetry`).
+No threads, no sockets: it consumes parsed pymavlink messages (:meth:`Rover.handle`), is
+advanced by a clock (:meth:`Rover.advance`, :meth:`Rover.service`) and sends to every
+transport (anything with ``send(msg)``). It *is* a
+:class:`~robustloc.sim.rover.RoverMotion` and decides when that motion starts, stops and
+takes bearings; telemetry carries the dead-reckoned belief, the truth goes only to the
+truth sinks.
+
+Frames: LOCAL_NED plane, x north, y east, m; headings rad from +x toward +y. Time:
+``time_boot_ms`` (ms) and the bearings' time (s, a whole number of ms, so the two agree
+exactly) count from the last (re)boot on the simulated clock; ``wall`` (s, monotonic)
+drives heartbeats, the GCS failsafe and idle telemetry.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from robustloc.errors import ConfigError, InputError, TransportError
+from robustloc.graphs.models import BEARING_NOISE_KINDS, BearingNoise, MotionNoise, uniform_std
+from robustloc.sim import telemetry
+from robustloc.sim.ardupilot import (DATA_STREAMS, MAX_TARGET_M, MODES, POSITION_ONLY_MASK, STREAM_PARAMS, STREAMABLE,
+                                     FailsafeAction, Mode)
+from robustloc.sim.params import Param, ParamTable, default_params, param_name, param_value_message
+from robustloc.sim.rover import Leg, LegKind, RoverMotion
+from robustloc.sim.scenarios import Scenario
+from robustloc.sim.transports import Transport
+
+logger = logging.getLogger(__name__)
+
+#: modes the SITL can enter (the others are refused with a STATUSTEXT)
+_SITL_MODES = (Mode.MANUAL, Mode.ACRO, Mode.STEERING, Mode.HOLD, Mode.LOITER, Mode.RTL, Mode.SMART_RTL, Mode.GUIDED)
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits and frames (POSITION_ONLY_MASK is the one use)
+_IGNORE_X, _IGNORE_Y, _IGNORE_Z = 1, 2, 4
+_MUST_IGNORE = 8 | 16 | 32 | 64 | 128 | 256 | 1024 | 2048
+_SUPPORTED_FRAMES = (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED, M.MAV_FRAME_BODY_NED,
+                     M.MAV_FRAME_BODY_OFFSET_NED)
+
+
+@dataclass(frozen=True)
+class RoverState:
+    """A snapshot of the rover (for tests and logs). Positions m, headings rad, time s."""
+
+    time: float
+    mode: Mode
+    mode_name: str
+    armed: bool
+    failsafe: bool
+    moving: bool
+    believed: tuple[float, float, float]
+    true: tuple[float, float, float]
+    legs_completed: int
+
+
+class Rover(RoverMotion):
+    """The vehicle: ArduPilot-Rover-like MAVLink behaviour over the motion of :class:`RoverMotion`.
+
+    Single-threaded: the owner calls :meth:`handle` for each received message,
+    :meth:`advance` to move simulated time, :meth:`service` for periodic work. ``wall``
+    arguments are monotonic wall-clock seconds (GCS failsafe and idle telemetry run on
+    the wall clock). ``seed``, ``camera``: as :class:`RoverMotion`; ``params``: parameter
+    values over :func:`default_params` (ConfigError if one is invalid).
+    """
+
+    def __init__(self, scenario: Scenario, *, vehicle: int = 1, seed: int | None = None,
+                 params: dict[str, float] | None = None, camera: Any = None) -> None:
+        super().__init__(scenario, vehicle=vehicle, seed=seed, camera=camera)
+        self.params = ParamTable(default_params(scenario, vehicle))
+        for name, value in (params or {}).items():
+            try:
+                self.params.set(name, value)
+            except InputError as exc:
+                raise ConfigError(str(exc)) from exc
+        # encoder used only to build message objects; transports pack them with their own seq
+        self._mav = M.MAVLink(None, srcSystem=vehicle, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
+        self.transports: list[Transport] = []
+        self.rejected_sysid = 0
+
+        self.boot_us = 0     # sim time of the last (re)boot: time_boot_ms counts from here
+        self.reboots = 0
+        self.mode = self._initial_mode()
+        self.armed = False
+        self.home = scenario.start_array.copy()
+        self.speed_override: float | None = None  # MAV_CMD_DO_CHANGE_SPEED, m/s
+        self.gcs_last_seen: float | None = None  # wall s
+        self.failsafe_triggered = False
+        self.streams = telemetry.Streams(self.params)
+        self._last_stationary_bearing: tuple[int, float] | None = None
+
+    # --- outputs -----------------------------------------------------------------------
+
+    def _send(self, msg: Any) -> None:
+        for t in list(self.transports):
+            try:
+                t.send(msg)
+            except (OSError, TransportError) as exc:
+                logger.warning("transport %r failed to send %s: %s", t, msg.get_type(), exc)
+
+    def text(self, severity: int, text: str) -> None:
+        """STATUSTEXT (MAV_SEVERITY_*), at most 50 characters as ArduPilot sends them."""
+        logger.info("STATUSTEXT %d: %s", severity, text)
+        self._send(telemetry.statustext(self._mav, severity, text))
+
+    def _truth(self, event: str, **extra: Any) -> None:
+        self.publish_truth(event, self.time_ms / 1000.0, **extra)
+
+    # --- clock -------------------------------------------------------------------------
+
+    @property
+    def time_ms(self) -> int:
+        """The autopilot's boot clock (``time_boot_ms``, and the bearings' time): from 0 at
+        each (re)boot; the simulation itself runs on :attr:`time_us`, which never goes back."""
+        return (self.time_us - self.boot_us) // 1000
+
+    def reboot(self, wall: float) -> None:
+        """What ArduPilot does on MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (param1 = 1): the
+        vehicle stops where it is, the boot clock restarts from 0, and it comes back
+        disarmed in INITIAL_MODE with its stream rates from the parameters (GCS-set message
+        intervals are gone). The local frame keeps its origin (the SITL's EKF origin is the
+        fixed home, as with a GPS origin that is the same after the reboot)."""
+        self.text(M.MAV_SEVERITY_INFO, "Rebooting")
+        self._stop(report=False)
+        self.armed = False
+        self.speed_override = None
+        self.failsafe_triggered = False
+        self.gcs_last_seen = None
+        self.boot_us = self.time_us
+        self.reboots += 1
+        self.mode = self._initial_mode()
+        self.streams.reset()
+        self._last_stationary_bearing = None
+        self._truth("reboot")
+        self.start(wall)
+
+    def _initial_mode(self) -> Mode:
+        """INITIAL_MODE, or MANUAL when it names no Rover mode."""
+        mode = int(self.params["INITIAL_MODE"])
+        return Mode(mode) if mode in MODES else Mode.MANUAL
+
+    @property
+    def busy(self) -> bool:
+        """True while a leg is being driven (lockstep advances time only then)."""
+        return self.leg is not None and self.armed
+
+    def state(self) -> RoverState:
+        return RoverState(time=self.time_ms / 1000.0, mode=self.mode, mode_name=self.mode.name,
+                          armed=self.armed, failsafe=self.failsafe_triggered, moving=self.busy,
+                          believed=(float(self.belief[0]), float(self.belief[1]), float(self.belief_heading)),
+                          true=(float(self.true_pos[0]), float(self.true_pos[1]), float(self.true_heading)),
+                          legs_completed=self.legs_completed)
+
+    def start(self, wall: float) -> None:
+        """Announce the vehicle (banner, first heartbeat, initial truth)."""
+        self.text(M.MAV_SEVERITY_INFO, "ArduRover V4.5.7 (robustloc SITL)")
+        self.text(M.MAV_SEVERITY_INFO, f"scenario {self.scenario.name}")
+        self._truth("start")
+        self.service(wall)
+
+    def advance(self, dt_us: int, wall: float) -> None:
+        """Move simulated time forward by ``dt_us`` (us); drive the current leg while armed."""
+        if dt_us < 0:
+            raise InputError(f"time cannot go backwards (dt_us={dt_us})")
+        if self.move(dt_us, driving=self.armed):
+            self._arrived(wall)
+
+    def service(self, wall: float) -> None:
+        """Periodic work: failsafe, stationary bearings, telemetry streams."""
+        self._failsafe_check(wall)
+        rate = self.params["SIM_BRG_RATE"]
+        if rate > 0 and self.leg is None:
+            interval_us = int(1e6 / rate)
+            last = self._last_stationary_bearing
+            if last is None or telemetry.due(last, interval_us, self.time_us, wall):
+                self._last_stationary_bearing = (self.time_us, wall)
+                self._send_position()
+                self._take_bearing("stationary")
+        for name in self.streams.due_now(self.time_us, wall):
+            msg = self._build(name)
+            if msg is not None:
+                self._send(msg)
+
+    def next_wall_deadline(self, wall: float) -> float:
+        """Wall time (s) by which :meth:`service` should run again."""
+        deadlines = [wall + 0.1]  # failsafe checked at 10 Hz, like Rover
+        deadlines.extend(self.streams.wall_deadlines())
+        rate = self.params["SIM_BRG_RATE"]
+        if rate > 0 and self._last_stationary_bearing is not None:
+            deadlines.append(self._last_stationary_bearing[1] + 1.0 / rate)
+        return min(deadlines)
+
+    # --- telemetry ---------------------------------------------------------------------
+
+    def _build(self, name: str) -> Any:
+        return telemetry.build(self._mav, name, time_ms=self.time_ms, mode=self.mode, armed=self.armed,
+                               failsafe=self.failsafe_triggered, belief=self.belief, heading=self.belief_heading,
+                               velocity=self.velocity)
+
+    def _send_position(self) -> None:
+        self._send(self._build("LOCAL_POSITION_NED"))
+        self._send(self._build("ATTITUDE"))
+
+    def _reply_for(self, msg_id: int) -> Any:
+        """The reply to MAV_CMD_REQUEST_MESSAGE ``msg_id``, or None if there is none."""
+        reply = telemetry.requested(self._mav, msg_id, vehicle=self.vehicle, home=self.home)
+        name = telemetry.msg_name(msg_id)
+        return reply if reply is not None else self._build(name) if name in STREAMABLE else None
+
+    # --- driving ------------------------------------------------------------------------
+
+    def _speed(self, kind: LegKind) -> float:
+        """m/s of a leg: WP_SPEED (0: CRUISE_SPEED) or DO_CHANGE_SPEED's; RTL_SPEED (0: that) home."""
+        cruise = self.params["CRUISE_SPEED"]
+        wp = self.params["WP_SPEED"] or cruise
+        if self.speed_override is not None:
+            wp = self.speed_override
+        if kind is LegKind.RTL:
+            return self.params["RTL_SPEED"] or wp
+        return wp
+
+    def _start_leg(self, target: np.ndarray, kind: LegKind) -> Leg:
+        """A leg to ``target`` (m, believed frame) with the speed and the motion error of the parameters."""
+        noise = MotionNoise(self.params["SIM_STEP_ERR"], math.radians(self.params["SIM_HDG_ERR"]))
+        return self.start_leg(target, kind, self._speed(kind), noise)
+
+    def _stop(self, report: bool = True) -> None:
+        """Stop where we are (HOLD, disarm, reboot): the leg is cut at the current point and,
+        with ``report``, the cut is a truth record."""
+        if self.stop_leg() is not None and report:
+            self._truth("stopped")
+
+    def _arrived(self, wall: float) -> None:
+        """What the autopilot says when a leg has been finished: the pose, then the bearing
+        taken at that pose with the same timestamp, then "Reached destination"."""
+        self._last_stationary_bearing = (self.time_us, wall)
+        self._send_position()
+        self.streams.emitted("LOCAL_POSITION_NED", self.time_us, wall)
+        self._take_bearing("arrival")
+        self.text(M.MAV_SEVERITY_INFO, "Reached destination")
+        self._send(self._mav.mission_item_reached_encode(0))
+
+    def bearing_noise(self) -> BearingNoise:
+        """The goniometer's error model from the SIM_BRG_* parameters."""
+        kind = BEARING_NOISE_KINDS[int(self.params["SIM_BRG_DIST"])]
+        return BearingNoise(kind, uniform_std(math.radians(self.params["SIM_BRG_ERR"])),
+                            float(self.params["SIM_BRG_DOF"]), float(self.params["SIM_BRG_OUTL"]))
+
+    def _take_bearing(self, event: str) -> None:
+        self.take_bearing(event, self.time_ms / 1000.0, self.bearing_noise())
+
+    # --- modes, arming, failsafe --------------------------------------------------------
+
+    def set_mode(self, mode: int, reason: str = "GCS") -> bool:
+        """Enter ``mode`` (ArduPilot Rover number); False (and a STATUSTEXT) if refused."""
+        if mode not in MODES:
+            self.text(M.MAV_SEVERITY_WARNING, f"No such mode {mode}")
+            return False
+        if mode == self.mode:
+            return True
+        mode = Mode(mode)
+        name = mode.name
+        if mode == Mode.AUTO:
+            self.text(M.MAV_SEVERITY_NOTICE, "No Mission. Can't set AUTO.")
+            return False
+        if mode not in _SITL_MODES:
+            self.text(M.MAV_SEVERITY_WARNING, f"Mode change to {name} failed: unavailable in SITL")
+            return False
+        self._stop()
+        self.mode = mode
+        if mode in (Mode.RTL, Mode.SMART_RTL):  # SMART_RTL has no recorded path here: straight home like RTL
+            self._start_leg(self.home.copy(), LegKind.RTL)
+        self.text(M.MAV_SEVERITY_INFO, f"Mode {name}" + ("" if reason == "GCS" else f" ({reason})"))
+        self._send(self._build("HEARTBEAT"))
+        return True
+
+    def arm(self, armed: bool) -> bool:
+        if armed == self.armed:
+            return True
+        if armed:
+            if self.mode == Mode.INITIALISING:
+                self.text(M.MAV_SEVERITY_CRITICAL, "Arm: Initialising")
+                return False
+            self.armed = True
+            self.text(M.MAV_SEVERITY_INFO, "Throttle armed")
+            # the first look before moving: a bearing at the pose where the vehicle arms
+            self._send_position()
+            self._take_bearing("armed")
+        else:
+            self._stop()
+            self.armed = False
+            self.text(M.MAV_SEVERITY_INFO, "Throttle disarmed")
+        self._send(self._build("HEARTBEAT"))
+        return True
+
+    def _failsafe_check(self, wall: float) -> None:
+        """Rover GCS failsafe: no heartbeat from SYSID_MYGCS for FS_TIMEOUT s -> FS_ACTION.
+
+        As in Rover/failsafe.cpp it never triggers before a GCS has been seen, nor in
+        HOLD or RTL; it clears (STATUSTEXT) when the heartbeat returns, the mode stays.
+        """
+        if int(self.params["FS_GCS_ENABLE"]) == 0 or self.gcs_last_seen is None:
+            lost = False
+        else:
+            lost = wall - self.gcs_last_seen >= self.params["FS_TIMEOUT"]
+        if self.failsafe_triggered and not lost:
+            self.failsafe_triggered = False
+            self.text(M.MAV_SEVERITY_INFO, "GCS Failsafe Cleared")
+            return
+        if lost and not self.failsafe_triggered and self.mode not in (Mode.HOLD, Mode.RTL):
+            self.failsafe_triggered = True
+            self.text(M.MAV_SEVERITY_WARNING, "GCS Failsafe")
+            action = int(self.params["FS_ACTION"])
+            if action == FailsafeAction.NONE:
+                return
+            if action == FailsafeAction.SMARTRTL and self.set_mode(Mode.SMART_RTL, "failsafe"):
+                return
+            if action in (FailsafeAction.RTL, FailsafeAction.SMARTRTL) and self.set_mode(Mode.RTL, "failsafe"):
+                return
+            if action == FailsafeAction.SMARTRTL_HOLD and self.set_mode(Mode.SMART_RTL, "failsafe"):
+                return
+            self.set_mode(Mode.HOLD, "failsafe")
+
+    # --- input -------------------------------------------------------------------------
+
+    def _for_me(self, msg: Any) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        return ts in (0, self.vehicle) and tc in (0, M.MAV_COMP_ID_AUTOPILOT1)
+
+    def handle(self, msg: Any, wall: float) -> None:
+        """Process one received MAVLink message (pymavlink object); never raises on bad content."""
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            return
+        if msg.get_srcSystem() == self.vehicle and mtype == "HEARTBEAT":
+            return  # our own echo
+        handler = getattr(self, "_on_" + mtype.lower(), None)
+        if handler is None:
+            return
+        if mtype != "HEARTBEAT" and not self._for_me(msg):
+            return
+        if (int(self.params["SYSID_ENFORCE"]) and mtype not in ("HEARTBEAT", "RADIO", "RADIO_STATUS")
+                and msg.get_srcSystem() != int(self.params["SYSID_MYGCS"])):
+            self.rejected_sysid += 1   # as ArduPilot's accept_packet: silently dropped
+            return
+        try:
+            handler(msg, wall)
+        except (ValueError, TypeError, OverflowError, struct.error) as exc:
+            # a message pymavlink decoded but whose content we cannot use: drop it, keep flying
+            logger.warning("dropped %s from %d/%d: %s", mtype, msg.get_srcSystem(), msg.get_srcComponent(), exc)
+
+    def _on_heartbeat(self, msg: Any, wall: float) -> None:
+        if msg.get_srcSystem() == int(self.params["SYSID_MYGCS"]):
+            self.gcs_last_seen = wall
+            self._failsafe_check(wall)
+
+    def _ack(self, msg: Any, command: int, result: int) -> None:
+        self._send(self._mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def _on_command_long(self, msg: Any, wall: float) -> None:
+        self._command(msg, wall, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
+                                               msg.param6, msg.param7])
+
+    def _on_command_int(self, msg: Any, wall: float) -> None:
+        self._command(msg, wall, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x),
+                                               float(msg.y), msg.z])
+
+    def _command(self, msg: Any, wall: float, command: int, p: list[float]) -> None:
+        result = M.MAV_RESULT_UNSUPPORTED
+        if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                result = M.MAV_RESULT_ACCEPTED if self.arm(True) else M.MAV_RESULT_FAILED
+            elif p[0] == 0.0:
+                result = M.MAV_RESULT_ACCEPTED if self.arm(False) else M.MAV_RESULT_FAILED
+            else:
+                result = M.MAV_RESULT_UNSUPPORTED
+        elif command == M.MAV_CMD_DO_SET_MODE:
+            if not (math.isfinite(p[0]) and math.isfinite(p[1])) or not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                result = M.MAV_RESULT_UNSUPPORTED
+            else:
+                result = M.MAV_RESULT_ACCEPTED if self.set_mode(int(p[1])) else M.MAV_RESULT_FAILED
+        elif command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            result = M.MAV_RESULT_ACCEPTED if self.set_mode(Mode.RTL) else M.MAV_RESULT_FAILED
+        elif command == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            if p[0] == 1.0:   # reboot the autopilot (0: nothing, 2: shutdown, 3: bootloader: refused)
+                self._ack(msg, command, M.MAV_RESULT_ACCEPTED)
+                self.reboot(wall)
+                return
+            result = M.MAV_RESULT_UNSUPPORTED
+        elif command == M.MAV_CMD_DO_CHANGE_SPEED:
+            if math.isfinite(p[1]) and 0 < p[1] <= self.params.get("CRUISE_SPEED").maximum:
+                self.speed_override = float(p[1])
+                result = M.MAV_RESULT_ACCEPTED
+            else:
+                result = M.MAV_RESULT_FAILED
+        elif command in (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            msg_id = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION if command != M.MAV_CMD_REQUEST_MESSAGE else int(p[0]) \
+                if math.isfinite(p[0]) else -1
+            reply = self._reply_for(msg_id)
+            result = M.MAV_RESULT_ACCEPTED if reply is not None else M.MAV_RESULT_FAILED
+            self._ack(msg, command, result)
+            if reply is not None:
+                self._send(reply)
+            return
+        elif command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self.streams.set_interval(p[0], p[1])
+        elif command == M.MAV_CMD_GET_MESSAGE_INTERVAL:
+            name = telemetry.msg_name(p[0])
+            if name in STREAMABLE:
+                self._ack(msg, command, M.MAV_RESULT_ACCEPTED)
+                interval = self.streams.intervals.get(name, 0)
+                self._send(self._mav.message_interval_encode(int(p[0]), interval if interval > 0 else -1))
+                return
+            result = M.MAV_RESULT_FAILED
+        self._ack(msg, command, result)
+
+    def _on_set_mode(self, msg: Any, wall: float) -> None:
+        # legacy SET_MODE: no ack message exists for it; the heartbeat shows the result
+        if msg.target_system not in (0, self.vehicle) or not msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return
+        self.set_mode(int(msg.custom_mode))
+
+    def _on_request_data_stream(self, msg: Any, wall: float) -> None:
+        pnames = list(DATA_STREAMS.values()) if msg.req_stream_id == M.MAV_DATA_STREAM_ALL else \
+            [DATA_STREAMS[msg.req_stream_id]] if msg.req_stream_id in DATA_STREAMS else []
+        rate = msg.req_message_rate if msg.start_stop else 0
+        for pname in pnames:
+            try:
+                self.params.set(pname, rate)
+            except InputError:
+                continue
+            self.streams.apply_param(pname)
+
+    # parameters
+
+    def _param_value(self, p: Param) -> Any:
+        return param_value_message(self._mav, self.params, p)
+
+    def _on_param_request_list(self, msg: Any, wall: float) -> None:
+        for i in range(len(self.params)):
+            self._send(self._param_value(self.params.at(i)))
+
+    def _on_param_request_read(self, msg: Any, wall: float) -> None:
+        p = self.params.at(msg.param_index) if msg.param_index >= 0 else self.params.get(param_name(msg.param_id))
+        if p is None:
+            self.text(M.MAV_SEVERITY_WARNING, f"Unknown parameter {param_name(msg.param_id) or msg.param_index}")
+            return
+        self._send(self._param_value(p))
+
+    def _on_param_set(self, msg: Any, wall: float) -> None:
+        name = param_name(msg.param_id)
+        p = self.params.get(name)
+        if p is None:
+            self.text(M.MAV_SEVERITY_WARNING, f"Unknown parameter {name}")
+            return
+        try:
+            self.params.set(name, msg.param_value)
+        except InputError as exc:
+            self.text(M.MAV_SEVERITY_WARNING, f"Param {name} rejected")
+            logger.warning("%s", exc)
+        if name in STREAM_PARAMS:
+            self.streams.apply_param(name)
+        self._send(self._param_value(p))  # new value, or the unchanged one when refused
+
+    # guided targets
+
+    def _on_set_position_target_local_ned(self, msg: Any, wall: float) -> None:
+        if self.mode != Mode.GUIDED:
+            self.text(M.MAV_SEVERITY_WARNING, "Target ignored: not in GUIDED")
+            return
+        if not self.armed:
+            self.text(M.MAV_SEVERITY_WARNING, "Target ignored: disarmed")
+            return
+        if msg.coordinate_frame not in _SUPPORTED_FRAMES:
+            self.text(M.MAV_SEVERITY_WARNING, f"Target frame {msg.coordinate_frame} unsupported")
+            return
+        mask = msg.type_mask
+        if mask & (_IGNORE_X | _IGNORE_Y) or (mask & _MUST_IGNORE) != _MUST_IGNORE:
+            self.text(M.MAV_SEVERITY_WARNING, f"Target type_mask {mask} unsupported, use {POSITION_ONLY_MASK}")
+            return
+        x, y = float(msg.x), float(msg.y)
+        if not (math.isfinite(x) and math.isfinite(y)):
+            self.text(M.MAV_SEVERITY_WARNING, "Target rejected: not finite")
+            return
+        if max(abs(x), abs(y)) > MAX_TARGET_M:  # ArduPilot refuses targets outside valid lat/lng
+            self.text(M.MAV_SEVERITY_WARNING, "Target rejected: out of range")
+            return
+        frame = msg.coordinate_frame
+        if frame == M.MAV_FRAME_LOCAL_NED:
+            target = np.array([x, y])
+        elif frame == M.MAV_FRAME_LOCAL_OFFSET_NED:
+            target = self.belief + np.array([x, y])
+        else:  # body frames: rotate by the believed yaw
+            c, s = math.cos(self.belief_heading), math.sin(self.belief_heading)
+            target = self.belief + np.array([c * x - s * y, s * x + c * y])
+        if self._start_leg(target, LegKind.GUIDED).duration_us == 0:
+            self.finish_leg()
+            self._arrived(wall)
+
+    def _on_mission_request_list(self, msg: Any, wall: float) -> None:
+        self._send(self._mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                                                  getattr(msg, "mission_type", 0)))
+
+    def _on_file_transfer_protocol(self, msg: Any, wall: float) -> None:
+        self._send(telemetry.ftp_refusal(self._mav, msg))
+
+    def _on_timesync(self, msg: Any, wall: float) -> None:
+        if msg.tc1 == 0:
+            self._send(self._mav.timesync_encode(time.monotonic_ns(), msg.ts1))
+

@@ -1,0 +1,221 @@
+"""The SITL rover's telemetry: how each reported message is built, and when a stream is due.
+
+Messages report the vehicle as ArduPilot Rover does: HEARTBEAT (mode, armed, failsafe),
+LOCAL_POSITION_NED (m, m/s) and ATTITUDE (yaw, rad) of the dead-reckoned belief in the
+LOCAL_NED plane (x north, y east), GLOBAL_POSITION_INT (degE7, mm, cm/s, cdeg) of the
+same belief about the EKF origin, SYS_STATUS, SYSTEM_TIME, and on request
+AUTOPILOT_VERSION, HOME_POSITION and GPS_GLOBAL_ORIGIN; STATUSTEXT and the refusal of
+MAVLink FTP. ``time_ms`` is ``time_boot_ms``.
+
+:class:`Streams` holds the interval (us) of every streamed message and when it was last
+emitted (simulated us, wall s).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from robustloc.sim.ardupilot import (CAPABILITIES, EARTH_RADIUS_M, FLIGHT_SW_VERSION, ORIGIN_ALT_M, ORIGIN_LAT,
+                                     ORIGIN_LON, STREAM_PARAMS, STREAMABLE, Mode)
+from robustloc.sim.params import ParamTable
+
+# HEARTBEAT base_mode flags by mode (as ArduPilot Rover sets them)
+_MANUAL_MODES = (Mode.MANUAL, Mode.ACRO, Mode.STEERING)
+_GUIDED_FLAG_MODES = (Mode.AUTO, Mode.RTL, Mode.SMART_RTL, Mode.GUIDED, Mode.LOITER, Mode.FOLLOW, Mode.SIMPLE,
+                      Mode.CIRCLE)
+_HEARTBEAT_US = 1_000_000  # HEARTBEAT at 1 Hz unless a GCS sets its interval
+
+# MAVLink FTP opcodes / errors (only what the refusal needs)
+_FTP_TERMINATE, _FTP_RESET, _FTP_ACK, _FTP_NAK = 1, 2, 128, 129
+_FTP_OPENS = (4, 6, 11)  # OpenFileRO, CreateFile, OpenFileWO
+_FTP_ERR_UNKNOWN, _FTP_ERR_NOT_FOUND = 7, 10
+
+
+# --- messages ------------------------------------------------------------------------------
+
+def base_mode(mode: Mode, armed: bool) -> int:
+    """HEARTBEAT.base_mode (MAV_MODE_FLAG_*) of ``mode``."""
+    base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if mode in _MANUAL_MODES:
+        base |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if mode == Mode.STEERING:
+            base |= M.MAV_MODE_FLAG_STABILIZE_ENABLED
+    elif mode in _GUIDED_FLAG_MODES:
+        base |= M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+    if armed:
+        base |= M.MAV_MODE_FLAG_SAFETY_ARMED
+    return base
+
+
+def system_status(armed: bool, failsafe: bool) -> int:
+    """HEARTBEAT.system_status (MAV_STATE_*)."""
+    if failsafe:
+        return M.MAV_STATE_CRITICAL
+    return M.MAV_STATE_ACTIVE if armed else M.MAV_STATE_STANDBY
+
+
+def latlon(ne: np.ndarray) -> tuple[float, float]:
+    """(lat, lon) in degrees of a LOCAL_NED position (m) about the EKF origin (flat earth)."""
+    lat = ORIGIN_LAT + math.degrees(ne[0] / EARTH_RADIUS_M)
+    lon = ORIGIN_LON + math.degrees(ne[1] / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT))))
+    return lat, lon
+
+
+def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsafe: bool, belief: np.ndarray,
+          heading: float, velocity: np.ndarray) -> Any:
+    """The streamed message ``name`` (one of STREAMABLE) of the believed pose (m, rad) and
+    velocity (m/s); None for another name."""
+    t = time_ms
+    if name == "HEARTBEAT":
+        return mav.heartbeat_encode(M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base_mode(mode, armed),
+                                    int(mode), system_status(armed, failsafe))
+    if name == "LOCAL_POSITION_NED":
+        return mav.local_position_ned_encode(t, float(belief[0]), float(belief[1]), 0.0,
+                                             float(velocity[0]), float(velocity[1]), 0.0)
+    if name == "ATTITUDE":
+        return mav.attitude_encode(t, 0.0, 0.0, float(heading), 0.0, 0.0, 0.0)
+    if name == "GLOBAL_POSITION_INT":
+        lat, lon = latlon(belief)
+        hdg = int(round(math.degrees(heading) * 100)) % 36000
+        return mav.global_position_int_encode(t, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                              int(ORIGIN_ALT_M * 1000), 0, int(round(velocity[0] * 100)),
+                                              int(round(velocity[1] * 100)), 0, hdg)
+    if name == "SYS_STATUS":
+        sensors = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                   | M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_GPS
+                   | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_AHRS)
+        # no fence: not present nor enabled, but healthy (no breach), as ArduPilot reports it
+        return mav.sys_status_encode(sensors, sensors, sensors | M.MAV_SYS_STATUS_GEOFENCE, 100, 12600, -1, -1,
+                                     0, 0, 0, 0, 0, 0)
+    if name == "SYSTEM_TIME":
+        return mav.system_time_encode(0, t)
+    return None
+
+
+def requested(mav: Any, msg_id: int, *, vehicle: int, home: np.ndarray) -> Any:
+    """A message that is sent only on request (MAV_CMD_REQUEST_MESSAGE): AUTOPILOT_VERSION
+    (ArduRover's firmware number, the SITL's capabilities), HOME_POSITION of ``home`` (m,
+    LOCAL_NED) or GPS_GLOBAL_ORIGIN (the EKF origin); None for any other id."""
+    if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+        return mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
+                                            vehicle)
+    if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
+        lat, lon = latlon(home)
+        return mav.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(ORIGIN_ALT_M * 1000),
+                                        float(home[0]), float(home[1]), 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+    if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+        return mav.gps_global_origin_encode(int(ORIGIN_LAT * 1e7), int(ORIGIN_LON * 1e7), int(ORIGIN_ALT_M * 1000))
+    return None
+
+
+def statustext(mav: Any, severity: int, text: str) -> Any:
+    """STATUSTEXT (MAV_SEVERITY_*), at most 50 ASCII characters as ArduPilot sends them."""
+    return mav.statustext_encode(severity, text.encode("ascii", "replace")[:50])
+
+
+def ftp_refusal(mav: Any, request: Any) -> Any:
+    """The answer to a FILE_TRANSFER_PROTOCOL request: MAVLink FTP is not offered, so every
+    request is NAKed (FileNotFound for opens) and clients such as MAVProxy fall back to
+    the parameter protocol at once; Terminate and Reset are ACKed."""
+    payload = bytes(request.payload)
+    seq, session, opcode = struct.unpack_from("<HBB", payload)
+    if opcode in (_FTP_TERMINATE, _FTP_RESET):
+        reply_op, err = _FTP_ACK, None
+    else:
+        reply_op, err = _FTP_NAK, _FTP_ERR_NOT_FOUND if opcode in _FTP_OPENS else _FTP_ERR_UNKNOWN
+    body = struct.pack("<HBBBBBBI", (seq + 1) % 65536, session, reply_op, 0 if err is None else 1, opcode, 0, 0, 0)
+    body += bytes([err]) if err is not None else b""
+    return mav.file_transfer_protocol_encode(0, request.get_srcSystem(), request.get_srcComponent(),
+                                             list(body.ljust(251, b"\0")))
+
+
+def msg_name(msg_id: float) -> str | None:
+    """The MAVLink message name of a (float) message id, or None."""
+    if not math.isfinite(msg_id):
+        return None
+    cls = M.mavlink_map.get(int(msg_id))
+    return cls.msgname if cls is not None else None
+
+
+# --- schedule ------------------------------------------------------------------------------
+
+def due(last: tuple[int, float], interval_us: int, now_us: int, wall: float, wall_only: bool = False) -> bool:
+    """True when ``interval_us`` has passed since ``last`` (sim us, wall s) on the wall
+    clock or, unless ``wall_only``, on the simulated clock (``now_us``)."""
+    last_sim, last_wall = last
+    if (wall - last_wall) * 1e6 >= interval_us:
+        return True
+    return not wall_only and now_us - last_sim >= interval_us
+
+
+class Streams:
+    """Intervals (us; 0 = off) and last emissions (sim us, wall s) of the streamed messages.
+
+    As at boot after :meth:`reset`: HEARTBEAT 1 Hz, the rest from the SR0_ parameters of
+    ``params``. HEARTBEAT is due on the wall clock only, the others on either clock, so
+    both lockstep time and an idle rover keep them flowing.
+    """
+
+    def __init__(self, params: ParamTable) -> None:
+        self._params = params
+        self.intervals: dict[str, int] = {}
+        self.last_emit: dict[str, tuple[int, float]] = {}
+        self.reset()
+
+    def reset(self) -> None:
+        """Intervals as at boot, nothing emitted yet."""
+        self.intervals = {"HEARTBEAT": _HEARTBEAT_US}
+        for pname in STREAM_PARAMS:
+            self.apply_param(pname)
+        self.last_emit = {}
+
+    def apply_param(self, pname: str) -> None:
+        """Take the rate (Hz) of the SR0_ parameter ``pname`` for its messages."""
+        for name in STREAM_PARAMS[pname]:
+            self.intervals[name] = self._param_interval(pname)
+
+    def _param_interval(self, pname: str) -> int:
+        rate = self._params[pname]
+        return int(1e6 / rate) if rate > 0 else 0
+
+    def set_interval(self, msg_id: float, interval_us: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: -1 off, 0 default rate, > 0 us (at least 1 ms); MAV_RESULT."""
+        name = msg_name(msg_id)
+        if name not in STREAMABLE or not math.isfinite(interval_us):
+            return M.MAV_RESULT_FAILED
+        if interval_us == -1:
+            self.intervals[name] = 0
+        elif interval_us == 0:  # default rate
+            self.intervals[name] = _HEARTBEAT_US if name == "HEARTBEAT" else next(
+                self._param_interval(p) for p, names in STREAM_PARAMS.items() if name in names)
+        elif interval_us > 0:
+            self.intervals[name] = max(int(interval_us), 1000)
+        else:
+            return M.MAV_RESULT_DENIED
+        return M.MAV_RESULT_ACCEPTED
+
+    def emitted(self, name: str, now_us: int, wall: float) -> None:
+        """``name`` went out at ``now_us`` / ``wall`` (its next one is an interval later)."""
+        self.last_emit[name] = (now_us, wall)
+
+    def due_now(self, now_us: int, wall: float) -> Iterator[str]:
+        """The streamed messages due now, in stream order, each marked emitted as it is yielded."""
+        for name, interval in self.intervals.items():
+            if interval <= 0:
+                continue
+            last = self.last_emit.get(name)
+            if last is None or due(last, interval, now_us, wall, wall_only=name == "HEARTBEAT"):
+                self.emitted(name, now_us, wall)
+                yield name
+
+    def wall_deadlines(self) -> Iterator[float]:
+        """Wall times (s) at which an emitted stream is next due."""
+        for name, interval in self.intervals.items():
+            if interval > 0 and name in self.last_emit:
+                yield self.last_emit[name][1] + interval / 1e6

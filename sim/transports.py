@@ -1,0 +1,113 @@
+"""Where the SITL rover's MAVLink goes and comes from: its transports.
+
+- :class:`MavutilTransport`: a pymavlink ``mavutil`` connection (UDP/TCP, e.g.
+  ``udpout:127.0.0.1:14550`` for MAVProxy or QGroundControl), unsigned;
+- :class:`ZenohTransport`: MAVLink over Zenoh through
+  :class:`robustloc.bridges.mavlink_link.MavlinkLink` (vehicle side, optionally signed).
+
+Both frame MAVLink 2 (ardupilotmega dialect) from component 1 (autopilot) and hand
+every parsed received message to a ``deliver`` callback (any thread). Several may be
+active at once: the rover sends every output to all of them.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, Protocol
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.errors import TransportError
+
+logger = logging.getLogger(__name__)
+
+
+class Transport(Protocol):
+    """Where the rover's MAVLink goes: anything with ``send(msg)`` (a pymavlink message)."""
+
+    def send(self, msg: Any) -> None: ...
+
+
+Inbox = Callable[[Any], None]
+
+
+class MavutilTransport:
+    """A pymavlink ``mavutil`` connection (``udpout:``, ``udpin:``, ``tcp:``, ``tcpin:`` ...).
+
+    Frames are MAVLink 2 (ardupilotmega dialect) from ``source_system``/component 1. A
+    reader thread hands every parsed message to ``deliver``.
+    """
+
+    def __init__(self, device: str, source_system: int, deliver: Inbox) -> None:
+        try:
+            conn = mavutil.mavlink_connection(device, source_system=source_system,
+                                              source_component=M.MAV_COMP_ID_AUTOPILOT1, autoreconnect=True)
+        except (OSError, ValueError) as exc:
+            raise TransportError(f"cannot open MAVLink connection {device!r}: {exc}") from exc
+        # MAVLink 2 on this connection only, without flipping mavutil's process-wide dialect
+        conn.mav = M.MAVLink(conn, srcSystem=source_system, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
+        conn.mav.robust_parsing = True
+        conn.WIRE_PROTOCOL_VERSION = "2.0"
+        conn.first_byte = False
+        self.device = device
+        self.conn = conn
+        self._deliver = deliver
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._read, name=f"sim-mavutil-{device}", daemon=True)
+        self._thread.start()
+
+    def __repr__(self) -> str:
+        return f"MavutilTransport({self.device!r})"
+
+    def _read(self) -> None:
+        while not self._closed.is_set():
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.05)
+            except (OSError, ValueError) as exc:
+                if self._closed.is_set():
+                    return
+                logger.debug("%s: receive error %s", self.device, exc)
+                time.sleep(0.05)
+                continue
+            if msg is not None and msg.get_type() != "BAD_DATA":
+                self._deliver(msg)
+
+    def send(self, msg: Any) -> None:
+        if self._closed.is_set():
+            return
+        with self._lock:
+            self.conn.mav.send(msg)
+
+    def close(self) -> None:
+        self._closed.set()
+        self._thread.join(timeout=1.0)
+        with self._lock:
+            try:
+                self.conn.close()
+            except OSError as exc:
+                logger.debug("close %s: %s", self.device, exc)
+
+
+class ZenohTransport:
+    """MAVLink over Zenoh through :class:`robustloc.bridges.mavlink_link.MavlinkLink` (vehicle side)."""
+
+    def __init__(self, session: Any, vehicle: int, deliver: Inbox, *, prefix: str = "robustloc",
+                 signing: Any = None) -> None:
+        self.link = MavlinkLink(session, vehicle, side="vehicle", prefix=prefix, source_system=vehicle,
+                                source_component=M.MAV_COMP_ID_AUTOPILOT1, signing=signing)
+        self.link.add_callback(deliver)
+
+    def __repr__(self) -> str:
+        return "ZenohTransport()"
+
+    def send(self, msg: Any) -> None:
+        self.link.send(msg)
+
+    def close(self) -> None:
+        self.link.close()
