@@ -9,6 +9,8 @@ import signal
 import threading
 from typing import Any
 
+from robustloc.bridges.signing import SigningConfig
+from robustloc.bridges.zenoh_session import add_zenoh_arguments, open_session, settings_from_args
 from robustloc.errors import ConfigError
 from robustloc.sim.scenarios import PRESETS, load_scenario
 from robustloc.sim.sitl import LOCKSTEP_TICK_US, SitlConfig, SitlVehicle
@@ -27,8 +29,6 @@ def _param(text: str) -> tuple[str, float]:
 
 
 def register(subparsers: Any) -> None:
-    from robustloc.bridges.zenoh_session import add_zenoh_arguments
-
     p = subparsers.add_parser(
         "sim", help="run the SITL rover (MAVLink 2, ArduPilot Rover behaviour)",
         description="Software-in-the-loop rover: MAVLink 2 over Zenoh (<prefix>/<vehicle>/mavlink/{in,out}) "
@@ -69,13 +69,9 @@ def run(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         session = None
         if not args.no_zenoh:
-            from robustloc.bridges.zenoh_session import open_session, settings_from_args
-
             session = stack.enter_context(open_session(settings_from_args(args)))
         signing = None
         if args.signing_key:
-            from robustloc.bridges.signing import SigningConfig
-
             signing = SigningConfig(key_file=args.signing_key, allow_unsigned=frozenset(args.allow_unsigned))
         vehicle = SitlVehicle(scenario, config, session=session, signing=signing)
         logger.info("sim: vehicle %d, scenario %s, %s, seed entropy %d", args.vehicle, scenario.name,

@@ -1,4 +1,4 @@
-"""``robustloc compare``: Monte Carlo comparison of design criteria (issue 3; paper §3.3, Fig. 1).
+"""``robustloc compare``: Monte Carlo comparison of design criteria (paper §3.3, Fig. 1).
 
 Runs every (strategy, run) of a scenario in-process on ``robustloc.graphs`` with the
 simulated robot of :mod:`robustloc.sim.compare_run`, then writes to ``--out``:

@@ -32,8 +32,8 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from robustloc.errors import ConfigError, InputError, TransportError
 from robustloc.graphs.models import BEARING_NOISE_KINDS, BearingNoise, MotionNoise, uniform_std
 from robustloc.sim import telemetry
-from robustloc.sim.ardupilot import (DATA_STREAMS, MAX_TARGET_M, MODES, POSITION_ONLY_MASK, STREAM_PARAMS, STREAMABLE,
-                                     FailsafeAction, Mode)
+from robustloc.sim.ardupilot import (MAX_TARGET_M, MODES, POSITION_ONLY_MASK, STREAM_PARAMS, STREAMABLE, FailsafeAction,
+                                     Mode)
 from robustloc.sim.params import Param, ParamTable, default_params, param_name, param_value_message
 from robustloc.sim.rover import Leg, LegKind, RoverMotion
 from robustloc.sim.scenarios import Scenario
@@ -434,15 +434,7 @@ class Rover(RoverMotion):
         self.set_mode(int(msg.custom_mode))
 
     def _on_request_data_stream(self, msg: Any, wall: float) -> None:
-        pnames = list(DATA_STREAMS.values()) if msg.req_stream_id == M.MAV_DATA_STREAM_ALL else \
-            [DATA_STREAMS[msg.req_stream_id]] if msg.req_stream_id in DATA_STREAMS else []
-        rate = msg.req_message_rate if msg.start_stop else 0
-        for pname in pnames:
-            try:
-                self.params.set(pname, rate)
-            except InputError:
-                continue
-            self.streams.apply_param(pname)
+        self.streams.request_data_stream(msg.req_stream_id, msg.req_message_rate if msg.start_stop else 0)
 
     # parameters
 

@@ -8,7 +8,8 @@ AUTOPILOT_VERSION, HOME_POSITION and GPS_GLOBAL_ORIGIN; STATUSTEXT and the refus
 MAVLink FTP. ``time_ms`` is ``time_boot_ms``.
 
 :class:`Streams` holds the interval (us) of every streamed message and when it was last
-emitted (simulated us, wall s).
+emitted (simulated us, wall s), and takes a GCS's SET_MESSAGE_INTERVAL and
+REQUEST_DATA_STREAM.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from robustloc.sim.ardupilot import (CAPABILITIES, EARTH_RADIUS_M, FLIGHT_SW_VERSION, ORIGIN_ALT_M, ORIGIN_LAT,
-                                     ORIGIN_LON, STREAM_PARAMS, STREAMABLE, Mode)
+from robustloc.errors import InputError
+from robustloc.sim.ardupilot import (CAPABILITIES, DATA_STREAMS, EARTH_RADIUS_M, FLIGHT_SW_VERSION, ORIGIN_ALT_M,
+                                     ORIGIN_LAT, ORIGIN_LON, STREAM_PARAMS, STREAMABLE, Mode)
 from robustloc.sim.params import ParamTable
 
 # HEARTBEAT base_mode flags by mode (as ArduPilot Rover sets them)
@@ -199,6 +201,18 @@ class Streams:
         else:
             return M.MAV_RESULT_DENIED
         return M.MAV_RESULT_ACCEPTED
+
+    def request_data_stream(self, stream_id: int, rate: float) -> None:
+        """REQUEST_DATA_STREAM: the SR0_ rate (Hz; 0 stops) of one stream group, or of all;
+        a rate its parameter refuses leaves that group as it was."""
+        pnames = list(DATA_STREAMS.values()) if stream_id == M.MAV_DATA_STREAM_ALL else \
+            [DATA_STREAMS[stream_id]] if stream_id in DATA_STREAMS else []
+        for pname in pnames:
+            try:
+                self._params.set(pname, rate)
+            except InputError:
+                continue
+            self.apply_param(pname)
 
     def emitted(self, name: str, now_us: int, wall: float) -> None:
         """``name`` went out at ``now_us`` / ``wall`` (its next one is an interval later)."""
