@@ -14,13 +14,32 @@ Telemetry: :class:`Heartbeat`, :class:`LocalPosition`, :class:`Attitude`,
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-#: ArduPilot Rover custom modes (Rover/mode.h)
-MANUAL, HOLD, RTL, GUIDED = 0, 4, 11, 15
+class Mode(enum.IntEnum):
+    """ArduPilot Rover custom modes: HEARTBEAT.custom_mode (pymavlink mode_mapping_rover)."""
+
+    MANUAL = 0
+    ACRO = 1
+    STEERING = 3
+    HOLD = 4
+    LOITER = 5
+    FOLLOW = 6
+    SIMPLE = 7
+    DOCK = 8
+    CIRCLE = 9
+    AUTO = 10
+    RTL = 11
+    SMART_RTL = 12
+    GUIDED = 15
+    INITIALISING = 16
+
+
+MANUAL, HOLD, RTL, GUIDED = Mode.MANUAL, Mode.HOLD, Mode.RTL, Mode.GUIDED
 #: SET_POSITION_TARGET_LOCAL_NED type_mask: position only (ignore velocity, acceleration, yaw)
 POSITION_ONLY_MASK = 3580
 

@@ -40,7 +40,7 @@ from robustloc.service.cli import add_common
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 log = logging.getLogger(__name__)
 

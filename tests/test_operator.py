@@ -21,7 +21,7 @@ from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import PRESETS
-from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 from test_sim_mavproxy import MAVPROXY, Lines
 
 PAPER = PRESETS["paper-2016"]
