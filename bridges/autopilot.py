@@ -9,7 +9,7 @@ Commands: :class:`SetMode` (``MAV_CMD_DO_SET_MODE`` in a COMMAND_LONG, custom mo
 :class:`Arm` (``MAV_CMD_COMPONENT_ARM_DISARM``), :class:`GoTo`
 (``SET_POSITION_TARGET_LOCAL_NED``, type_mask 3580: position only).
 Telemetry: :class:`Heartbeat`, :class:`LocalPosition`, :class:`Attitude`,
-:class:`CommandAck`, :class:`StatusText`.
+:class:`CommandAck`, :class:`SystemTime`, :class:`StatusText`.
 """
 
 from __future__ import annotations
@@ -120,11 +120,20 @@ class CommandAck:
 
 
 @dataclass(frozen=True)
+class SystemTime:
+    """The vehicle's GPS clock against its boot clock: ``unix`` s (0 = no GPS time yet),
+    ``boot`` s (time_boot_ms)."""
+
+    unix: float
+    boot: float
+
+
+@dataclass(frozen=True)
 class StatusText:
     text: str
 
 
-Telemetry = Heartbeat | LocalPosition | Attitude | CommandAck | StatusText
+Telemetry = Heartbeat | LocalPosition | Attitude | CommandAck | SystemTime | StatusText
 
 
 def decode(msg: Any) -> Telemetry | None:
@@ -139,6 +148,8 @@ def decode(msg: Any) -> Telemetry | None:
         return Attitude(float(msg.yaw))
     if kind == "COMMAND_ACK":
         return CommandAck(int(msg.command), int(msg.result))
+    if kind == "SYSTEM_TIME":
+        return SystemTime(msg.time_unix_usec / 1e6, msg.time_boot_ms / 1000.0)
     if kind == "STATUSTEXT":
         text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
         return StatusText(text.rstrip("\x00"))

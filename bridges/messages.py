@@ -24,6 +24,7 @@ from robustloc.errors import WireError
 SCHEMA_VERSION = 1
 
 BEARING_FRAMES = ("world", "body")
+BEARING_CLOCKS = ("boot", "unix")
 MAX_AZIMUTH = 100.0   # rad: |azimuth| accepted before wrapping
 MIN_SIGMA = 1e-9      # rad: floor of a claimed precision (the SITL's noise-free floor, sim.sensors)
 
@@ -154,7 +155,10 @@ class _Message:
 class Bearing(_Message):
     """One azimuth measurement of the source from one vehicle.
 
-    vehicle: MAVLink system id. time: s (sender's clock, sim or Unix time).
+    vehicle: MAVLink system id. time: s, when the bearing was taken, on ``clock``: "boot"
+    (default) = the vehicle's boot clock, the clock of its LOCAL_POSITION_NED.time_boot_ms
+    (the SITL's simulated time); "unix" = Unix time (s since 1970, UTC), which the service
+    maps to the boot clock through the vehicle's SYSTEM_TIME (time_unix_usec <-> time_boot_ms).
     azimuth: rad, wrapped to (-pi, pi]; from +x (north) toward +y (east) in ``frame``
     ("world": LOCAL_NED plane; "body": relative to the vehicle's heading).
     sigma: standard deviation of the azimuth noise, rad, > 0.
@@ -170,9 +174,12 @@ class Bearing(_Message):
     sigma: float
     sensor: str = "goniometer"
     seq: int = 0
+    clock: str = "boot"
 
     def __post_init__(self) -> None:
         kind = self.TYPE
+        if self.clock not in BEARING_CLOCKS:
+            raise _fail(kind, "clock", f"must be one of {BEARING_CLOCKS}, got {self.clock!r}")
         object.__setattr__(self, "vehicle", _int(self.vehicle, kind, "vehicle"))
         if not 0 <= self.vehicle <= 255:
             raise _fail(kind, "vehicle", f"must be a MAVLink system id 0..255, got {self.vehicle}")
@@ -195,7 +202,7 @@ class Bearing(_Message):
     def to_dict(self) -> dict[str, Any]:
         return {
             "vehicle": self.vehicle, "time": self.time, "azimuth": self.azimuth, "frame": self.frame,
-            "sigma": self.sigma, "sensor": self.sensor, "seq": self.seq,
+            "sigma": self.sigma, "sensor": self.sensor, "seq": self.seq, "clock": self.clock,
         }
 
     @classmethod
@@ -205,6 +212,7 @@ class Bearing(_Message):
             vehicle=_require(obj, k, "vehicle"), time=_require(obj, k, "time"),
             azimuth=_require(obj, k, "azimuth"), frame=_require(obj, k, "frame"),
             sigma=_require(obj, k, "sigma"), sensor=obj.get("sensor", "goniometer"), seq=obj.get("seq", 0),
+            clock=obj.get("clock", "boot"),
         )
 
 

@@ -15,6 +15,7 @@ by the next :meth:`ServiceCore.flush`.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 
 from robustloc.bridges.messages import Bearing, MessageError
@@ -26,6 +27,8 @@ HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
 MAX_EARLY = 256         # bearings kept per vehicle before its first position
 MIN_MOVE = 1e-3         # fraction of a step below which telemetry jitter is not a move (no odometry)
 MAX_PAYLOAD = 64 * 1024  # bytes of a bearing or request payload; larger ones are refused unparsed
+BOOT_CLOCK_RESOLUTION = 1e-3  # s: time_boot_ms
+UNIX_LOOKING = 1e9      # s: a boot-clock time this large (31 years up) is most likely Unix time
 
 
 class BearingIntake:
@@ -57,6 +60,30 @@ class BearingIntake:
         if key_vehicle is not None and key_vehicle != b.vehicle:
             self.reject("bearing", f"vehicle {b.vehicle} published on vehicle {key_vehicle}'s key")
             return
+        if b.clock == "unix":
+            self._check_unix_bearing(vs, b, now)
+            return
+        self._admit(vs, b, now)
+
+    def _check_unix_bearing(self, vs: VehicleState, b: Bearing, now: float) -> None:
+        """A Unix-stamped bearing on the vehicle's boot clock, through its SYSTEM_TIME; it
+        waits (at most MAX_EARLY) until the vehicle has sent one with a Unix time."""
+        if vs.unix_offset is None:
+            if len(vs.unmapped) >= MAX_EARLY:
+                self.reject("bearing", f"vehicle {b.vehicle} has sent no SYSTEM_TIME with a Unix time "
+                                       f"(GPS time) yet: a Unix-stamped bearing cannot be tied to its clock "
+                                       f"({MAX_EARLY} waiting)")
+                return
+            vs.unmapped.append(b)
+            self.counters["bearing.awaiting_system_time"] += 1
+            return
+        # + one ms (the boot clock's resolution): the mapped time is then at or just after the
+        # true one, so it is tied to the telemetry sample at its time, not the one before
+        mapped = b.time - vs.unix_offset + BOOT_CLOCK_RESOLUTION
+        self._admit(vs, dataclasses.replace(b, time=mapped, clock="boot"), now)
+
+    def _admit(self, vs: VehicleState, b: Bearing, now: float) -> None:
+        """A bearing on the vehicle's boot clock: early, or checked."""
         if not vs.registered:
             # valid but early (Zenoh keys are not ordered against each other): kept until the
             # vehicle's first position, at most MAX_EARLY of them
@@ -79,8 +106,9 @@ class BearingIntake:
         # until live telemetry arrives (just after a restart) the newest journaled pose is the reference
         ref = vs.newest_time
         if b.time > ref + FUTURE_TOLERANCE:
+            hint = ' (a Unix time? send it with "clock": "unix")' if b.time > UNIX_LOOKING else ""
             self.reject("bearing", f"timestamp {b.time:.3f} s is {b.time - ref:.1f} s ahead of "
-                                   f"vehicle {b.vehicle}'s telemetry")
+                                   f"vehicle {b.vehicle}'s telemetry on its boot clock" + hint)
             return
         if b.time < vs.last_bearing_time - self.config.reorder_window:
             self.reject("bearing", f"out of order by {vs.last_bearing_time - b.time:.3f} s "

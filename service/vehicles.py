@@ -54,6 +54,7 @@ from robustloc.bridges.autopilot import (
     LocalPosition,
     SetMode,
     StatusText,
+    SystemTime,
 )
 
 log = logging.getLogger(__name__)
@@ -129,6 +130,8 @@ class VehicleState:
     ready_wall: float = 0.0          # wall when the link last became ready
     commanded: bool = False          # the service has had it ready (GUIDED, armed) since it started
     back_wall: float | None = None   # wall when its heartbeat last came back after a loss
+    unix_offset: float | None = None  # s: Unix time - boot time, from its SYSTEM_TIME
+    unmapped: list = field(default_factory=list)   # Unix-stamped Bearings before the first SYSTEM_TIME
     bearings_used: int = 0           # its bearings the estimator took (its first look is one)
     steps: int = 0
     last_bearing_time: float = -math.inf
@@ -221,6 +224,17 @@ class VehicleControl:
         elif isinstance(tm, CommandAck):
             if not tm.accepted:
                 self.reject("mavlink", f"vehicle {vehicle} refused command {tm.command}: result {tm.result}")
+        elif isinstance(tm, SystemTime):
+            if tm.unix > 0 and math.isfinite(tm.unix):
+                # time_boot_ms is floored to the ms, so every sample's unix - boot is at or
+                # above the true offset: the least seen is the best estimate
+                first = vs.unix_offset is None
+                offset = tm.unix - tm.boot
+                vs.unix_offset = offset if first else min(vs.unix_offset, offset)
+                if first and vs.unmapped:   # Unix-stamped bearings waiting for the mapping
+                    waiting, vs.unmapped = vs.unmapped, []
+                    for b in waiting:
+                        self._check_unix_bearing(vs, b, now)
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
 

@@ -91,6 +91,8 @@ class Rover(RoverMotion):
         self.rejected_sysid = 0
 
         self.boot_us = 0     # sim time of the last (re)boot: time_boot_ms counts from here
+        # Unix time (us) at sim time 0: the GPS clock SYSTEM_TIME reports (realtime: the wall's)
+        self.unix_at_zero_us = int(time.time() * 1e6)
         self.reboots = 0
         self.mode = self._initial_mode()
         self.armed = False
@@ -164,7 +166,9 @@ class Rover(RoverMotion):
                           legs_completed=self.legs_completed)
 
     def start(self, wall: float) -> None:
-        """Announce the vehicle (banner, first heartbeat, initial truth)."""
+        """Announce the vehicle (banner, first heartbeat, initial truth); its GPS clock starts
+        at the wall's Unix time now (realtime: simulated time follows the wall from here)."""
+        self.unix_at_zero_us = int(time.time() * 1e6) - self.time_us
         self.text(M.MAV_SEVERITY_INFO, "ArduRover V4.5.7 (robustloc SITL)")
         self.text(M.MAV_SEVERITY_INFO, f"scenario {self.scenario.name}")
         self._truth("start")
@@ -207,7 +211,7 @@ class Rover(RoverMotion):
     def _build(self, name: str) -> Any:
         return telemetry.build(self._mav, name, time_ms=self.time_ms, mode=self.mode, armed=self.armed,
                                failsafe=self.failsafe_triggered, belief=self.belief, heading=self.belief_heading,
-                               velocity=self.velocity)
+                               velocity=self.velocity, unix_us=self.unix_at_zero_us + self.time_us)
 
     def _send_position(self) -> None:
         self._send(self._build("LOCAL_POSITION_NED"))
@@ -392,6 +396,17 @@ class Rover(RoverMotion):
                 result = M.MAV_RESULT_UNSUPPORTED
             else:
                 result = M.MAV_RESULT_ACCEPTED if self.set_mode(int(p[1])) else M.MAV_RESULT_FAILED
+        elif command == M.MAV_CMD_DO_REPOSITION:
+            # ArduPilot: go to (lat, lon) in GUIDED (param2's CHANGE_MODE flag: enter GUIDED first);
+            # COMMAND_INT carries degE7 integers, COMMAND_LONG degrees
+            scale = 1e-7 if msg.get_type() == "COMMAND_INT" else 1.0
+            if not (math.isfinite(p[4]) and math.isfinite(p[5])):
+                result = M.MAV_RESULT_DENIED
+            else:
+                if math.isfinite(p[1]) and int(p[1]) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE:
+                    self.set_mode(Mode.GUIDED)
+                ok = self._guided_goto(telemetry.north_east(p[4] * scale, p[5] * scale), wall)
+                result = M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED
         elif command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             result = M.MAV_RESULT_ACCEPTED if self.set_mode(Mode.RTL) else M.MAV_RESULT_FAILED
         elif command == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
@@ -487,9 +502,6 @@ class Rover(RoverMotion):
         if not (math.isfinite(x) and math.isfinite(y)):
             self.text(M.MAV_SEVERITY_WARNING, "Target rejected: not finite")
             return
-        if max(abs(x), abs(y)) > MAX_TARGET_M:  # ArduPilot refuses targets outside valid lat/lng
-            self.text(M.MAV_SEVERITY_WARNING, "Target rejected: out of range")
-            return
         frame = msg.coordinate_frame
         if frame == M.MAV_FRAME_LOCAL_NED:
             target = np.array([x, y])
@@ -498,9 +510,41 @@ class Rover(RoverMotion):
         else:  # body frames: rotate by the believed yaw
             c, s = math.cos(self.belief_heading), math.sin(self.belief_heading)
             target = self.belief + np.array([c * x - s * y, s * x + c * y])
-        if self._start_leg(target, LegKind.GUIDED).duration_us == 0:
+        self._guided_goto(target, wall)
+
+    def _guided_goto(self, target: np.ndarray, wall: float) -> bool:
+        """Drive to ``target`` (m, LOCAL_NED) in GUIDED and armed, as every GUIDED way of
+        asking does; False (and a STATUSTEXT) when refused."""
+        if self.mode != Mode.GUIDED or not self.armed:
+            self.text(M.MAV_SEVERITY_WARNING, "Target ignored: " + ("not in GUIDED" if self.armed else "disarmed"))
+            return False
+        if not np.all(np.isfinite(target)) or float(np.max(np.abs(target))) > MAX_TARGET_M:
+            self.text(M.MAV_SEVERITY_WARNING, "Target rejected: out of range")   # outside valid lat/lng
+            return False
+        if self._start_leg(np.asarray(target, dtype=float), LegKind.GUIDED).duration_us == 0:
             self.finish_leg()
             self._arrived(wall)
+        return True
+
+    def _on_set_position_target_global_int(self, msg: Any, wall: float) -> None:
+        """A map click of a ground station: (lat, lon) degE7, position only."""
+        mask = msg.type_mask
+        if mask & (_IGNORE_X | _IGNORE_Y) or (mask & _MUST_IGNORE) != _MUST_IGNORE:
+            self.text(M.MAV_SEVERITY_WARNING, f"Target type_mask {mask} unsupported, use {POSITION_ONLY_MASK}")
+            return
+        self._guided_goto(telemetry.north_east(msg.lat_int * 1e-7, msg.lon_int * 1e-7), wall)
+
+    def _on_mission_item_int(self, msg: Any, wall: float) -> None:
+        """MISSION_ITEM_INT with current = 2: ArduPilot's "guided mode" waypoint (MAVProxy
+        ``guided``, QGroundControl's go-to); answered with MISSION_ACK."""
+        if msg.current != 2 or msg.command != M.MAV_CMD_NAV_WAYPOINT:
+            self._send(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                    M.MAV_MISSION_UNSUPPORTED, getattr(msg, "mission_type", 0)))
+            return
+        ok = self._guided_goto(telemetry.north_east(msg.x * 1e-7, msg.y * 1e-7), wall)
+        self._send(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                M.MAV_MISSION_ACCEPTED if ok else M.MAV_MISSION_ERROR,
+                                                getattr(msg, "mission_type", 0)))
 
     def _on_mission_request_list(self, msg: Any, wall: float) -> None:
         self._send(self._mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0,

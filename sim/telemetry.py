@@ -69,10 +69,17 @@ def latlon(ne: np.ndarray) -> tuple[float, float]:
     return lat, lon
 
 
+def north_east(lat: float, lon: float) -> np.ndarray:
+    """The LOCAL_NED position (m) of (lat, lon) degrees about the EKF origin: latlon's inverse."""
+    return np.array([math.radians(lat - ORIGIN_LAT) * EARTH_RADIUS_M,
+                     math.radians(lon - ORIGIN_LON) * EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT))])
+
+
 def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsafe: bool, belief: np.ndarray,
-          heading: float, velocity: np.ndarray) -> Any:
+          heading: float, velocity: np.ndarray, unix_us: int = 0) -> Any:
     """The streamed message ``name`` (one of STREAMABLE) of the believed pose (m, rad) and
-    velocity (m/s); None for another name."""
+    velocity (m/s); ``unix_us``: the GPS clock's Unix time for SYSTEM_TIME (0 = none, as
+    ArduPilot before a GPS fix); None for another name."""
     t = time_ms
     if name == "HEARTBEAT":
         return mav.heartbeat_encode(M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base_mode(mode, armed),
@@ -96,7 +103,14 @@ def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsaf
         return mav.sys_status_encode(sensors, sensors, sensors | M.MAV_SYS_STATUS_GEOFENCE, 100, 12600, -1, -1,
                                      0, 0, 0, 0, 0, 0)
     if name == "SYSTEM_TIME":
-        return mav.system_time_encode(0, t)
+        return mav.system_time_encode(int(unix_us), t)
+    if name == "GPS_RAW_INT":   # a 3D fix at the believed position, as ArduPilot's SITL GPS reports
+        lat, lon = latlon(belief)
+        speed = float(np.hypot(velocity[0], velocity[1]))
+        cog = int(round(math.degrees(heading) * 100)) % 36000
+        return mav.gps_raw_int_encode(int(unix_us), M.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
+                                      int(round(lon * 1e7)), int(ORIGIN_ALT_M * 1000), 121, 65535,
+                                      int(round(speed * 100)), cog, 10)
     return None
 
 

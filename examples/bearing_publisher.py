@@ -1,0 +1,97 @@
+"""A minimal bearing sensor for robustloc: Unix-stamped bearings on ``<prefix>/<vehicle>/bearing``.
+
+    python examples/bearing_publisher.py --connect tcp/192.168.1.10:7447 --vehicle 1 [--frame body]
+    python examples/bearing_publisher.py --connect tcp/127.0.0.1:7447 --from-sim-truth   # against robustloc sim
+
+A real sensor replaces :func:`read_sensor` (one azimuth, rad, from +x = north toward +y =
+east in ``world`` frame, or from the vehicle's heading in ``body`` frame). Each bearing is
+stamped with the sensor computer's Unix time (``"clock": "unix"``); the service ties it to
+the vehicle's boot clock through the vehicle's SYSTEM_TIME, so this computer's clock must be
+synchronised with the autopilot's GPS time (NTP or PPS), to a few ms.
+
+``--from-sim-truth`` stands in for the sensor against ``robustloc sim``: on each pose the
+simulator reports on ``<prefix>/sim/truth`` (armed, arrival) it measures the true bearing
+with Gaussian noise of ``--sigma`` and publishes it at once (the rover stands still there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import threading
+import time
+
+import zenoh
+
+from robustloc.bridges import keys
+from robustloc.bridges.messages import Bearing
+
+
+def read_sensor() -> float:
+    """One azimuth from the real sensor, rad. Replace this."""
+    raise NotImplementedError("plug your sensor in here, or run with --from-sim-truth")
+
+
+def session(connect: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([connect]))
+    return zenoh.open(conf)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--connect", required=True, help="Zenoh endpoint of the service, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--prefix", default="robustloc")
+    ap.add_argument("--vehicle", type=int, default=1)
+    ap.add_argument("--frame", choices=("world", "body"), default="world")
+    ap.add_argument("--sigma", type=float, default=math.radians(3.0), help="bearing std, rad (default 3 deg)")
+    ap.add_argument("--rate", type=float, default=1.0, help="Hz, real-sensor mode")
+    ap.add_argument("--from-sim-truth", action="store_true", help="measure robustloc sim's truth (a stand-in)")
+    ap.add_argument("--count", type=int, default=0, help="stop after this many bearings (0 = never)")
+    args = ap.parse_args(argv)
+    s = session(args.connect)
+    pub = s.declare_publisher(keys.bearing(args.prefix, args.vehicle))
+    sent = [0]
+    done = threading.Event()
+    rng = random.Random()
+
+    def publish(azimuth: float) -> None:
+        b = Bearing(vehicle=args.vehicle, time=time.time(), azimuth=azimuth, frame=args.frame, sigma=args.sigma,
+                    sensor="example", seq=sent[0], clock="unix")
+        pub.put(b.to_bytes())
+        sent[0] += 1
+        if args.count and sent[0] >= args.count:
+            done.set()
+
+    def on_truth(sample: zenoh.Sample) -> None:
+        ev = json.loads(sample.payload.to_bytes())
+        if ev.get("vehicle") != args.vehicle or ev.get("event") not in ("armed", "arrival"):
+            return
+        sx, sy = ev["source"]
+        m = math.atan2(sy - ev["y"], sx - ev["x"])
+        if args.frame == "body":
+            m -= ev["heading"]
+        publish(math.remainder(m + rng.gauss(0.0, args.sigma), 2 * math.pi))
+
+    try:
+        if args.from_sim_truth:
+            sub = s.declare_subscriber(keys.sim_truth(args.prefix), on_truth)
+            done.wait()
+            sub.undeclare()
+        else:
+            while not done.is_set():
+                publish(read_sensor())
+                done.wait(1.0 / args.rate)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        s.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,91 @@
+"""A bearing's time base: the vehicle's boot clock, or Unix time mapped through its SYSTEM_TIME."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import open_zenoh_pair, wait_until
+from robustloc.bridges.messages import Bearing
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.service.journal import Journal
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+PAPER = PRESETS["paper-2016"]
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "bearing_publisher.py"
+
+
+@pytest.mark.slow
+def test_an_external_unix_stamped_sensor_completes_a_mission(tmp_path):
+    """The shipped example publisher, a separate process, stamps each bearing with its Unix
+    time; the realtime SITL sends SYSTEM_TIME as ArduPilot does; every bearing is tied to the
+    pose where it was taken (its mapped time falls at that arrival, before the next leg)."""
+    steps = 6
+    pair = open_zenoh_pair()
+    truth: list[dict] = []
+    config = ServiceConfig(vehicles=(1,), max_steps=steps, candidates=72, journal=str(tmp_path / "j.db"))
+    sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=21, lockstep=False, goniometer=False), session=pair.b)
+    sitl.add_truth_sink(lambda p: truth.append(__import__("json").loads(p)))
+    sensor = subprocess.Popen([sys.executable, str(EXAMPLE), "--connect", pair.endpoint, "--from-sim-truth",
+                               "--sigma", str(PAPER.bearing_std), "--count", str(steps + 1)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            assert svc.wait(timeout=90), sensor.stderr.read1().decode() if sensor.poll() is not None else "timeout"
+            state = svc.core.state()
+        assert sensor.wait(timeout=20) == 0
+    finally:
+        if sensor.poll() is None:
+            sensor.kill()
+        pair.b.close()
+        pair.a.close()
+    assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: steps}
+    assert state["counters"].get("rejected.bearing", 0) == 0
+    with Journal(config.journal) as j:
+        bearings = [e.payload for e in j.events(("bearing",))]
+    looks = [r["time"] for r in truth if r["event"] in ("armed", "arrival")]
+    assert len(bearings) == len(looks) == steps + 1
+    for b, t in zip(bearings, looks):
+        # taken just after the rover stopped there (the sensor's latency), on the boot clock
+        assert 0.0 <= b["time"] - t < 0.5, (b["time"], t)
+    assert [b["completes_step"] for b in bearings] == [False] + [True] * steps
+    # one pose per look: the start, then each arrival
+    assert [b["pose_index"] for b in bearings] == list(range(steps + 1))
+
+
+def _bearing(t: float, clock: str = "boot") -> bytes:
+    return Bearing(vehicle=1, time=t, azimuth=1.0, frame="world", sigma=0.1, clock=clock).to_bytes()
+
+
+def test_a_unix_bearing_waits_for_system_time_then_maps_and_a_boot_bearing_in_unix_says_why(tmp_path):
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    from robustloc.service.core import ServiceCore
+    from test_policy import Outputs, _mav, _wire
+
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    journal = Journal(config.journal)
+    try:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+        mav = _mav(1)
+        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(2000, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
+        unix = 1.8e9
+        core.handle_bearing_payload(1, _bearing(unix + 2.0, "unix"), 10.0)   # no SYSTEM_TIME yet: waits
+        assert core.counters["bearing.awaiting_system_time"] == 1 and not core._staged
+        core.handle_mavlink(1, _wire(mav, mav.system_time_encode(int((unix + 2.0) * 1e6), 2000)), 10.0)
+        # mapped to 2.001 s (at or just after its true time): held until the telemetry passes it
+        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(2100, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
+        assert [ev["time"] for kind, _v, ev in core._staged if kind == "bearing"] == [pytest.approx(2.001)]
+        # a Unix time sent as boot time: refused, and the reason says what it looks like
+        core.handle_bearing_payload(1, _bearing(unix + 3.0), 10.0)
+        assert "clock" in core.rejections[-1]["reason"] and "Unix" in core.rejections[-1]["reason"]
+        with pytest.raises(Exception):
+            Bearing(vehicle=1, time=1.0, azimuth=1.0, frame="world", sigma=0.1, clock="gps")
+        assert M.MAVLINK_MSG_ID_SYSTEM_TIME
+    finally:
+        journal.close()
