@@ -9,9 +9,15 @@ stamped with the sensor computer's Unix time (``"clock": "unix"``); the service 
 the vehicle's boot clock through the vehicle's SYSTEM_TIME, so this computer's clock must be
 synchronised with the autopilot's GPS time (NTP or PPS), to a few ms.
 
-``--from-sim-truth`` stands in for the sensor against ``robustloc sim``: on each pose the
-simulator reports on ``<prefix>/sim/truth`` (armed, arrival) it measures the true bearing
-with Gaussian noise of ``--sigma`` and publishes it at once (the rover stands still there).
+Two stand-ins for a sensor, for trying the chain end to end:
+
+- ``--from-sim-truth`` against ``robustloc sim`` on Zenoh: on each pose the simulator reports
+  on ``<prefix>/sim/truth`` (armed, arrival) it measures the true bearing with Gaussian noise
+  of ``--sigma`` and publishes it at once (the rover stands still there);
+- ``--beacon X,Y``: a beacon at a surveyed point (m, LOCAL_NED): each time the vehicle comes
+  to rest (its LOCAL_POSITION_NED on ``<prefix>/<vehicle>/mavlink/out``, as the UDP bridge
+  or the SITL put it there) it publishes the bearing of the beacon from that position, with
+  noise; it works against ArduPilot SITL or hardware through ``robustloc bridge udp``.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import threading
 import time
 
 import zenoh
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing
@@ -51,8 +58,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sigma", type=float, default=math.radians(3.0), help="bearing std, rad (default 3 deg)")
     ap.add_argument("--rate", type=float, default=1.0, help="Hz, real-sensor mode")
     ap.add_argument("--from-sim-truth", action="store_true", help="measure robustloc sim's truth (a stand-in)")
+    ap.add_argument("--beacon", help="X,Y: a beacon at a surveyed point, m LOCAL_NED (a stand-in)")
     ap.add_argument("--count", type=int, default=0, help="stop after this many bearings (0 = never)")
     args = ap.parse_args(argv)
+    if args.beacon and args.frame != "world":
+        ap.error("--beacon gives world-frame bearings (drop --frame body)")
     s = session(args.connect)
     pub = s.declare_publisher(keys.bearing(args.prefix, args.vehicle))
     sent = [0]
@@ -77,8 +87,31 @@ def main(argv: list[str] | None = None) -> int:
             m -= ev["heading"]
         publish(math.remainder(m + rng.gauss(0.0, args.sigma), 2 * math.pi))
 
+    parser = mavlink2.MAVLink(None)
+    looked: dict[str, tuple[float, float] | None] = {"at": None, "last": None}
+
+    def on_mavlink(sample: zenoh.Sample) -> None:
+        try:
+            msgs = parser.parse_buffer(sample.payload.to_bytes()) or []
+        except mavlink2.MAVError:
+            return
+        for msg in msgs:
+            if msg.get_type() != "LOCAL_POSITION_NED" or msg.get_srcSystem() != args.vehicle:
+                continue
+            here = (msg.x, msg.y)
+            # at rest (two samples at one place, no velocity) somewhere new: look once
+            if here == looked["last"] and math.hypot(msg.vx, msg.vy) < 1e-6 and here != looked["at"]:
+                bx, by = (float(v) for v in args.beacon.split(","))
+                publish(math.remainder(math.atan2(by - msg.y, bx - msg.x) + rng.gauss(0.0, args.sigma), 2 * math.pi))
+                looked["at"] = here
+            looked["last"] = here
+
     try:
-        if args.from_sim_truth:
+        if args.beacon:
+            sub = s.declare_subscriber(keys.mavlink_out(args.prefix, args.vehicle), on_mavlink)
+            done.wait()
+            sub.undeclare()
+        elif args.from_sim_truth:
             sub = s.declare_subscriber(keys.sim_truth(args.prefix), on_truth)
             done.wait()
             sub.undeclare()

@@ -100,7 +100,7 @@ class Service:
         self._own_session = session is None
         if config.signing_key:
             load_key(config.signing_key)  # refuse a bad key file (mode, size) before the journal is written
-        self.journal = Journal(config.journal)
+        self.journal = Journal(config.journal, exclusive=True)   # one writer: a second service fails here
         self.session = session
         self.links: dict[int, MavlinkLink] = {}
         self.publishers: dict[str, Any] = {}

@@ -20,7 +20,7 @@ import math
 
 from robustloc.bridges.messages import Bearing, MessageError
 from robustloc.service.recovery import apply_event
-from robustloc.service.vehicles import Link, Phase, VehicleState
+from robustloc.service.vehicles import Link, Mission, Phase, VehicleState, bearing_key
 
 FUTURE_TOLERANCE = 5.0  # s a bearing may lead the vehicle's newest telemetry before it is refused
 HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
@@ -56,6 +56,10 @@ class BearingIntake:
             return
         if vs.link == Link.REBOOTED:
             self.reject("bearing", f"vehicle {b.vehicle} rebooted: its bearings are not used", publish=False)
+            return
+        if self.mission == Mission.COMPLETED:
+            self.reject("bearing", f"mission completed ({self.mission_reason}): bearing of vehicle {b.vehicle} "
+                                   "not used", publish=False)
             return
         if key_vehicle is not None and key_vehicle != b.vehicle:
             self.reject("bearing", f"vehicle {b.vehicle} published on vehicle {key_vehicle}'s key")
@@ -96,11 +100,18 @@ class BearingIntake:
         self._check_bearing(vs, b, now)
 
     def _check_bearing(self, vs: VehicleState, b: Bearing, now: float) -> None:
-        if vs.seen((b.time, b.azimuth)):
-            # a re-delivery (Zenoh history after a restart, a retransmission): already journaled
-            self.counters["bearing.already_journaled"] += 1
+        key = bearing_key(b.sensor, b.seq, b.time, b.azimuth)
+        known = vs.seen(key)
+        if known is not None:
+            if known == b.azimuth:
+                # a re-delivery (Zenoh history after a restart, a retransmission): already journaled
+                self.counters["bearing.already_journaled"] += 1
+            else:   # the same bearing's key with another value: never lets it replace the first
+                self.counters["bearing.conflict"] += 1
+                self.reject("bearing", f"vehicle {b.vehicle} {b.sensor} seq {b.seq} at {b.time:.3f} s is already "
+                                       f"journaled with another azimuth ({known:.6f} rad): conflict, refused")
             return
-        if any(h.time == b.time and h.azimuth == b.azimuth for _w, h in vs.held):
+        if any(bearing_key(h.sensor, h.seq, h.time, h.azimuth) == key for _w, h in vs.held):
             self.counters["bearing.already_held"] += 1
             return
         # until live telemetry arrives (just after a restart) the newest journaled pose is the reference
@@ -174,7 +185,7 @@ class BearingIntake:
         ev = {"vehicle": v, "pose_index": k, "azimuth": b.azimuth, "azimuth_raw": b.azimuth, "frame": b.frame,
               "sigma": max(b.sigma, floor), "sigma_reported": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
         self._staged.append(("bearing", v, ev))
-        vs.remember((b.time, b.azimuth), b.time, self.config.reorder_window)
+        vs.remember(bearing_key(b.sensor, b.seq, b.time, b.azimuth), b.azimuth, b.time, self.config.reorder_window)
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
 
     def _register(self, vs: VehicleState, t: float, x: float, y: float) -> None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import collections
 import ctypes
+import fcntl
 import json
 import math
 import os
@@ -120,12 +121,15 @@ class Journal:
     ``steer=False`` leaves the writer wherever the OS puts it (for comparisons).
     """
 
-    def __init__(self, path: str | Path, *, steer: bool = True) -> None:
+    def __init__(self, path: str | Path, *, steer: bool = True, exclusive: bool = False) -> None:
         self.path = Path(path)
         if self.path.is_dir():
             raise ConfigError(f"journal path {self.path} is a directory")
         if not self.path.parent.exists():
             raise ConfigError(f"journal directory {self.path.parent} does not exist")
+        self._lock_fd: int | None = None
+        if exclusive:
+            self._lock_fd = _lock_single_writer(self.path)
         self._send_lock = threading.Lock()     # request bytes and the pending queue, in one order
         self._recv_lock = threading.Lock()     # one reader of replies at a time
         self._defer_lock = threading.Lock()
@@ -339,6 +343,9 @@ class Journal:
                 pass
             self._fail(f"journal {self.path} is closed")
         self._stop_process()
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)   # releases the single-writer lock
+            self._lock_fd = None
 
     @property
     def writer_pid(self) -> int:
@@ -362,6 +369,28 @@ class Journal:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _lock_single_writer(path: Path) -> int:
+    """Take the journal's single-writer lock: ``flock`` on the sidecar ``<journal>.lock``,
+    held for the life of this process (the kernel drops it when the process dies, SIGKILL
+    included), so a second service on the same journal fails before it writes anything.
+    The lock file names the holder's pid. Returns the lock's file descriptor."""
+    lock = Path(str(path) + ".lock")
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    except OSError as exc:
+        raise ConfigError(f"cannot open the journal's lock file {lock}: {exc.strerror}") from exc
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise JournalError(f"journal {path} is in use by another service (pid {holder}): one writer at a time") \
+            from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
 
 
 def open_existing(path: str | Path) -> Journal:

@@ -18,7 +18,7 @@ from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
 from robustloc.service.config import RUNTIME_KEYS, ServiceConfig
 from robustloc.service.journal import JournalEvent
-from robustloc.service.vehicles import Control, Mission, Phase, VehicleState
+from robustloc.service.vehicles import Control, Mission, Phase, VehicleState, bearing_key
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +140,8 @@ class Recovery:
             elif ev.kind == "bearing":
                 vs.bearings_used += 1
                 vs.last_bearing_time = max(vs.last_bearing_time, p["time"])
-                vs.remember((p["time"], p["azimuth_raw"]), p["time"], self.config.reorder_window)
+                key = bearing_key(p.get("sensor", "goniometer"), p.get("seq", 0), p["time"], p["azimuth_raw"])
+                vs.remember(key, p["azimuth_raw"], p["time"], self.config.reorder_window)
                 if p.get("completes_step"):
                     vs.steps += 1
                     vs.phase, vs.target, vs.plan_time = Phase.IDLE, None, None
@@ -178,5 +179,7 @@ class Recovery:
             plans.append(("plan", vs.vehicle, plan.to_dict()))
         if plans:
             self.journal.append_many(plans)
+            for _kind, _v, p in plans:   # what the service now acts on, for whoever watches
+                self.out.publish("plan", Plan.from_dict(p).to_bytes())
             self.counters["restore.replanned"] += len(plans)
             log.info("restore: recomputed %d plan(s) of the last update", len(plans))

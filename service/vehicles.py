@@ -105,6 +105,12 @@ class Mission(enum.StrEnum):
     COMPLETED = "completed"
 
 
+def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
+    """A bearing's identity for the duplicate check: (sensor, seq, time); a sensor that
+    does not number its bearings (seq 0) is told apart by its azimuth as well."""
+    return (sensor, seq, time) if seq else (sensor, 0, time, azimuth)
+
+
 @dataclass
 class VehicleState:
     vehicle: int
@@ -143,25 +149,27 @@ class VehicleState:
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
     suspect: list = field(default_factory=list)   # Bearings that came while the telemetry was behind
-    accepted: dict = field(default_factory=dict)    # (time, azimuth) -> time, duplicate check
+    accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
 
-    def remember(self, key: tuple, t: float, window: float) -> None:
-        """Record an accepted bearing's key for the duplicate check; forget those older
-        than the reorder window (refused as out of order anyway) and, past
-        DUPLICATE_MEMORY keys, the oldest (8x the 1 024 samples a publisher's
-        cache can re-deliver), so memory stays bounded at any bearing rate."""
-        self.accepted[hash(key)] = t
+    def remember(self, key: tuple, azimuth: float, t: float, window: float) -> None:
+        """Record an accepted bearing's key ``(sensor, seq, time)`` and azimuth for the
+        duplicate check; forget those older than the reorder window (refused as out of
+        order anyway) and, past DUPLICATE_MEMORY keys, the oldest (8x the 1 024 samples a
+        publisher's cache can re-deliver), so memory stays bounded at any bearing rate."""
+        self.accepted[hash(key)] = (t, azimuth)
         if len(self.accepted) > DUPLICATE_MEMORY:
             del self.accepted[next(iter(self.accepted))]
         if len(self.accepted) > self._prune_at:
             horizon = max(self.last_bearing_time, t) - window - 1e-6
-            self.accepted = {k: v for k, v in self.accepted.items() if v >= horizon}
+            self.accepted = {k: v for k, v in self.accepted.items() if v[0] >= horizon}
             self._prune_at = max(4096, 2 * len(self.accepted))   # amortised O(1)
 
-    def seen(self, key: tuple) -> bool:
-        return hash(key) in self.accepted
+    def seen(self, key: tuple) -> float | None:
+        """The azimuth accepted under ``key``, or None."""
+        hit = self.accepted.get(hash(key))
+        return None if hit is None else hit[1]
 
     @property
     def telemetry_time(self) -> float:

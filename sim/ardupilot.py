@@ -43,6 +43,7 @@ CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILIT
 #: SET_POSITION_TARGET_LOCAL_NED: the only supported use is "position only" (bridges.autopilot's
 #: POSITION_ONLY_MASK, 3580; 3576 with z given is taken too)
 MAX_TARGET_M = 1e7  # m: |x|, |y| of a target beyond this are refused
+SAME_TARGET_M = 1e-6  # m: a target this close to the current destination is the same one
 
 #: ArduPilot SITL default location (CMAC), the EKF origin and home of GLOBAL_POSITION_INT
 ORIGIN_LAT, ORIGIN_LON, ORIGIN_ALT_M = -35.363261, 149.165230, 584.0

@@ -32,7 +32,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from robustloc.errors import ConfigError, InputError, TransportError
 from robustloc.graphs.models import BEARING_NOISE_KINDS, BearingNoise, MotionNoise, uniform_std
 from robustloc.sim import telemetry
-from robustloc.sim.ardupilot import (MAX_TARGET_M, MODES, POSITION_ONLY_MASK, STREAM_PARAMS, STREAMABLE, FailsafeAction,
+from robustloc.sim.ardupilot import (MAX_TARGET_M, SAME_TARGET_M, MODES, POSITION_ONLY_MASK, STREAM_PARAMS, STREAMABLE, FailsafeAction,
                                      Mode)
 from robustloc.sim.params import Param, ParamTable, default_params, param_name, param_value_message
 from robustloc.sim.rover import Leg, LegKind, RoverMotion
@@ -521,7 +521,13 @@ class Rover(RoverMotion):
         if not np.all(np.isfinite(target)) or float(np.max(np.abs(target))) > MAX_TARGET_M:
             self.text(M.MAV_SEVERITY_WARNING, "Target rejected: out of range")   # outside valid lat/lng
             return False
-        if self._start_leg(np.asarray(target, dtype=float), LegKind.GUIDED).duration_us == 0:
+        target = np.asarray(target, dtype=float)
+        same = self.leg.belief_end if self.leg is not None else None if self.legs_started == 0 else self.belief
+        if same is not None and float(np.max(np.abs(target - same))) <= SAME_TARGET_M:
+            # the destination it already has (a ground station's or a restarted companion's
+            # re-send): ArduPilot keeps going, or stays there, without a new leg or a new arrival
+            return True
+        if self._start_leg(target, LegKind.GUIDED).duration_us == 0:
             self.finish_leg()
             self._arrived(wall)
         return True

@@ -120,6 +120,10 @@ def test_sigkill_at_random_steps_resumes_and_matches_uninterrupted_run(tmp_path)
 
     def fire(step: int, mode: str) -> None:
         with lock:
+            if mode == "after-plan":
+                # the first plan seen at or after its step (a plan recomputed by a restart may
+                # be journaled before this process's subscriber sees the new service)
+                step = min((s for s, m in plan.items() if m == mode and s <= step), default=-1)
             if plan.get(step) != mode:
                 return
             del plan[step]

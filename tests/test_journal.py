@@ -357,3 +357,38 @@ def test_a_step_hands_over_its_target_before_it_publishes_anything(tmp_path):
             assert order.index("plan") > i + 1 and order.index("estimate") > i + 1
     finally:
         rig.journal.close()
+
+
+def test_one_writer_a_second_service_fails_at_start_and_a_sigkilled_one_releases(tmp_path):
+    """The journal's single-writer lock: a second ``robustloc serve`` on a journal in use
+    exits 1 with one line and writes nothing; after SIGKILL of the first, a new one starts."""
+    import signal
+    import subprocess
+    import sys
+
+    journal = tmp_path / "j.db"
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(f'[service]\njournal = "{journal}"\n')
+    serve = [sys.executable, "-m", "robustloc.cli", "serve", "--config", str(cfg)]
+    first = subprocess.Popen(serve, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert first.stdout.readline().startswith("robustloc serve: prefix")
+        with Journal(journal) as j:   # a reader is not a writer: it may look
+            before = j.count()
+        second = subprocess.run(serve, capture_output=True, text=True, timeout=60)
+        assert second.returncode == 1
+        err = second.stderr.strip().splitlines()
+        assert len(err) == 1 and "in use by another service" in err[0] and str(first.pid) in err[0], err
+        with Journal(journal) as j:
+            assert j.count() == before
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=10)
+        third = subprocess.Popen(serve, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert third.stdout.readline().startswith("robustloc serve: prefix")
+        finally:
+            third.send_signal(signal.SIGTERM)
+            assert third.wait(timeout=30) == 0
+    finally:
+        if first.poll() is None:
+            first.kill()

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import open_zenoh_pair, wait_until
+from conftest import open_zenoh_pair
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service

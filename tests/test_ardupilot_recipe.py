@@ -1,0 +1,82 @@
+"""docs/ardupilot.md, command by command, with ``robustloc sim`` standing in for ArduPilot:
+the vehicle with two UDP outputs, MAVProxy alongside on the first, the UDP bridge on the
+second, the service with the field-100m mission model, the example bearing publisher with a
+beacon, then a stop: the vehicle holds."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from conftest import free_port, query_json, wait_until, zenoh_config
+from robustloc.bridges import keys
+from test_sim_mavproxy import MAVPROXY, Lines
+
+ROOT = Path(__file__).resolve().parents[1]
+ROBUSTLOC = [sys.executable, "-m", "robustloc.cli"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_the_ardupilot_recipe_runs_as_written(tmp_path):
+    gcs_port, bridge_port, zport = free_port("udp"), free_port("udp"), free_port()
+    env = dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(tmp_path))
+    procs: list[subprocess.Popen] = []
+
+    def run(cmd: list[str], **kw) -> subprocess.Popen:
+        p = subprocess.Popen(cmd, cwd=tmp_path, env=env, **kw)
+        procs.append(p)
+        return p
+
+    try:
+        # 1. the vehicle, two outputs; MAVProxy on the first
+        run(ROBUSTLOC + ["sim", "--scenario", "field-100m", "--realtime", "--no-zenoh", "--udp", f"udpout:127.0.0.1:{gcs_port}",
+                         "--udp", f"udpout:127.0.0.1:{bridge_port}"], stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL)
+        gcs = run([sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{gcs_port}", f"--state-basedir={tmp_path}",
+                   "--default-modules=mode,arm,cmdlong,misc"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                  stderr=subprocess.STDOUT, text=True)
+        out = Lines(gcs.stdout)
+        assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+        # 2. the service (listening) and the bridge
+        run(ROBUSTLOC + ["serve", "--scenario", "field-100m", "--vehicle", "1", "--journal", "field.db",
+                         "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--max-steps", "400"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        run(ROBUSTLOC + ["bridge", "udp", "--endpoint", f"udpin:127.0.0.1:{bridge_port}", "--endpoint-role", "vehicle",
+                         "--vehicle", "1", "--zenoh-connect", f"tcp/127.0.0.1:{zport}"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        # 3. bearings: the example publisher with a beacon at the field's source
+        run([sys.executable, str(ROOT / "examples" / "bearing_publisher.py"), "--connect", f"tcp/127.0.0.1:{zport}",
+             "--vehicle", "1", "--beacon", "100,40"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        # 4. watch, and stop
+        with zenoh.open(zenoh_config(connect=(f"tcp/127.0.0.1:{zport}",))) as s:
+            mission = keys.service_queryable("robustloc", "mission")
+
+            def steps() -> int:
+                try:
+                    return sum(query_json(s, mission)["mission"]["steps"].values())
+                except (AssertionError, KeyError):
+                    return 0
+
+            assert wait_until(lambda: steps() >= 5, 60), "\n".join(out.lines[-20:])
+            assert query_json(s, mission, {"command": "stop"})["ok"]
+            assert out.wait_for("HOLD", 15), "\n".join(out.lines[-20:])   # on_complete, seen by the GCS
+            state = query_json(s, keys.service_queryable("robustloc", "state"))
+            assert state["mission"]["state"] == "stopped"
+            assert state["counters"].get("rejected.bearing", 0) == 0 and state["estimate"]["bearings"] >= 6
+    finally:
+        if gcs.stdin and not gcs.stdin.closed:
+            gcs.stdin.close()
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()

@@ -1,0 +1,66 @@
+"""Bearing intake: duplicates on (sensor, seq, time), conflicts, bearings after completion;
+and the SITL's idempotent re-sent target (a restarted service's re-send is no new leg)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from robustloc.bridges.messages import Bearing
+from robustloc.service.config import ServiceConfig
+from robustloc.service.core import ServiceCore
+from robustloc.service.journal import Journal
+from robustloc.service.vehicles import Mission
+from robustloc.sim.protocol import Rover
+from robustloc.sim.scenarios import PRESETS
+from test_policy import Outputs, _mav, _wire
+
+
+def _core(tmp_path):
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    journal = Journal(config.journal)
+    core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+    mav = _mav(1)
+    core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(1000, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
+    return core, journal
+
+
+def _b(t: float, az: float, seq: int) -> bytes:
+    return Bearing(vehicle=1, time=t, azimuth=az, frame="world", sigma=0.1, seq=seq).to_bytes()
+
+
+def test_a_reused_bearing_key_with_another_value_is_a_conflict(tmp_path):
+    core, journal = _core(tmp_path)
+    try:
+        core.handle_bearing_payload(1, _b(1.0, 0.5, 7), 10.0)
+        core.flush(10.0)
+        n = journal.count("bearing")
+        core.handle_bearing_payload(1, _b(1.0, 0.5, 7), 10.0)        # a re-delivery: counted, ignored
+        core.handle_bearing_payload(1, _b(1.0, -0.9, 7), 10.0)       # the same key, another azimuth
+        core.flush(10.0)
+        assert journal.count("bearing") == n
+        assert core.counters["bearing.already_journaled"] == 1 and core.counters["bearing.conflict"] == 1
+        assert "conflict" in core.rejections[-1]["reason"]
+        core.handle_bearing_payload(1, _b(1.0, -0.9, 8), 10.0)       # another seq: a bearing of its own
+        core.flush(10.0)
+        assert journal.count("bearing") == n + 1
+        source = None if core.snapshot is None else core.snapshot.source
+        core.mission = Mission.COMPLETED
+        core.handle_bearing_payload(1, _b(1.0, 2.0, 9), 10.0)        # after the mission: refused
+        core.flush(10.0)
+        assert journal.count("bearing") == n + 1 and "mission completed" in core.rejections[-1]["reason"]
+        assert (core.snapshot.source is None) == (source is None)
+    finally:
+        journal.close()
+
+
+def test_the_sitl_takes_a_re_sent_target_as_the_one_it_has():
+    rover = Rover(PRESETS["paper-2016"], seed=1)
+    rover.set_mode(15)
+    rover.arm(True)
+    assert rover._guided_goto(np.array([0.01, 0.0]), 0.0)
+    leg = rover.leg
+    assert rover._guided_goto(np.array([0.01, 0.0]), 0.0) and rover.leg is leg   # driving on, no new draw
+    rover.advance(200_000, 0.0)   # arrives
+    arrivals = rover.legs_completed
+    assert rover._guided_goto(np.array([0.01, 0.0]), 0.0)
+    assert rover.leg is None and rover.legs_completed == arrivals              # already there: no arrival
