@@ -30,12 +30,16 @@ from typing import Any
 
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.mission import MissionModel
-from robustloc.graphs.policy import canonical_rule_name
+from robustloc.graphs.policy import canonical_rule_name, parse_rule
 from robustloc.scenario_files import load_mission
 
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("graph", "implicit")
+#: the planner's bounds: candidate headings, and candidates x horizon (scored bearings) a
+#: plan; at the bound a plan takes about 10 ms and 10-20 MB (``python benchmarks/planner.py``)
+MAX_CANDIDATES = 36_000
+PLAN_BUDGET = 144_000
 #: the service's default MAVLink system id: distinct from the 255 of MAVProxy, QGroundControl
 #: and Mission Planner (a ground station alongside must stay distinguishable) and from the
 #: low ids vehicles take; an autopilot's SYSID_MYGCS names it when the service's heartbeat,
@@ -165,11 +169,15 @@ def _validate(c: ServiceConfig) -> None:
     except InputError as exc:
         raise ConfigError(f"criterion: {exc}") from exc
     object.__setattr__(c, "criterion", key)
+    work = c.candidates * parse_rule(key).horizon
+    if work > PLAN_BUDGET:
+        raise ConfigError(f"candidates {c.candidates} x horizon {parse_rule(key).horizon} of {key} = {work} exceeds "
+                          f"the planner's budget of {PLAN_BUDGET} scored bearings a plan (one plan <= 50 ms, <= 64 MB)")
     if c.on_complete not in ON_COMPLETE:
         raise ConfigError(f"on_complete must be one of {', '.join(ON_COMPLETE)}, got {c.on_complete!r}")
     if c.estimator not in ESTIMATORS:
         raise ConfigError(f"estimator must be one of {ESTIMATORS}, got {c.estimator!r}")
-    positive_int = {"candidates": (8, 100_000), "lag": (2, 100_000)}
+    positive_int = {"candidates": (8, MAX_CANDIDATES), "lag": (2, 100_000)}
     for name, (lo, hi) in positive_int.items():
         v = getattr(c, name)
         if not lo <= v <= hi:

@@ -100,8 +100,9 @@ class Recovery:
                 try:   # keys of another version (not runtime settings now) are left out
                     known = {k: v for k, v in p["config"].items() if k in RUNTIME_KEYS}
                     self.config = self.config.with_changes(known, runtime_only=True)
-                except ConfigError as exc:
-                    log.warning("journal config event %d ignored: %s", ev.seq, exc)
+                except ConfigError as exc:   # refused now (tighter bounds): counted, the rest goes on
+                    self.counters["restore.config_refused"] += 1
+                    self.reject("config", f"journaled config #{ev.seq} refused on restore: {exc}", publish=False)
                 continue
             if ev.kind == "control":
                 vs = self.vehicles.get(ev.vehicle)

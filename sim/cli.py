@@ -51,7 +51,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--prefix", default="robustloc", help="Zenoh key prefix (default robustloc)")
     p.add_argument("--no-zenoh", action="store_true", help="no Zenoh session: MAVLink over --udp only")
     p.add_argument("--signing-key", default=None, metavar="FILE",
-                   help="MAVLink 2 signing key (32 bytes, mode 0600) for the Zenoh MAVLink link")
+                   help="MAVLink 2 signing key (32 bytes, mode 0600): every link signs and refuses unsigned "
+                        "frames (Zenoh and --udp)")
     p.add_argument("--allow-unsigned", action="append", default=[], metavar="MSG",
                    help="message accepted unsigned when signing, e.g. HEARTBEAT (repeatable)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")

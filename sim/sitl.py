@@ -61,9 +61,9 @@ class SitlVehicle:
     ``session``: an open zenoh.Session (optional): MAVLink over Zenoh, bearings on
     ``<prefix>/<vehicle>/bearing``, camera frames on ``<prefix>/<vehicle>/camera``,
     truth on ``<prefix>/sim/truth``; ``signing``: a
-    :class:`robustloc.bridges.signing.SigningConfig` for the Zenoh MAVLink link (the
+    :class:`robustloc.bridges.signing.SigningConfig` for every MAVLink link, Zenoh and UDP (the
     link then drops unsigned or badly signed frames). ``config.udp``: mavutil device
-    strings (unsigned).
+    strings.
     Extra in-process sinks (tests) can be added before :meth:`start`.
     """
 
@@ -129,7 +129,7 @@ class SitlVehicle:
     def _open(self) -> None:
         rover, cfg = self.rover, self.config
         for device in cfg.udp:
-            t = MavutilTransport(device, cfg.vehicle, self.deliver)
+            t = MavutilTransport(device, cfg.vehicle, self.deliver, signing=self.signing)
             self._owned.append(t)
             rover.transports.append(t)
         rover.transports.extend(self._extra_transports)

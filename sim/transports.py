@@ -1,7 +1,7 @@
 """Where the SITL rover's MAVLink goes and comes from: its transports.
 
 - :class:`MavutilTransport`: a pymavlink ``mavutil`` connection (UDP/TCP, e.g.
-  ``udpout:127.0.0.1:14550`` for MAVProxy or QGroundControl), unsigned;
+  ``udpout:127.0.0.1:14550`` for MAVProxy or QGroundControl), signed when the SITL signs;
 - :class:`ZenohTransport`: MAVLink over Zenoh through
   :class:`robustloc.bridges.mavlink_link.MavlinkLink` (vehicle side, optionally signed).
 
@@ -22,9 +22,15 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.bridges.signing import clock_timestamp, load_key
 from robustloc.errors import TransportError
 
 logger = logging.getLogger(__name__)
+
+
+def _msg_name(msg_id: int) -> str:
+    cls = M.mavlink_map.get(msg_id)
+    return cls.msgname if cls is not None else ""
 
 
 class Transport(Protocol):
@@ -43,7 +49,7 @@ class MavutilTransport:
     reader thread hands every parsed message to ``deliver``.
     """
 
-    def __init__(self, device: str, source_system: int, deliver: Inbox) -> None:
+    def __init__(self, device: str, source_system: int, deliver: Inbox, signing: Any = None) -> None:
         try:
             conn = mavutil.mavlink_connection(device, source_system=source_system,
                                               source_component=M.MAV_COMP_ID_AUTOPILOT1, autoreconnect=True)
@@ -54,6 +60,13 @@ class MavutilTransport:
         conn.mav.robust_parsing = True
         conn.WIRE_PROTOCOL_VERSION = "2.0"
         conn.first_byte = False
+        if signing is not None:
+            # pymavlink's own signing: outgoing frames signed, incoming ones without a valid
+            # signature come back as BAD_DATA (dropped below) unless their type is allowed
+            allowed = frozenset(signing.allow_unsigned)
+            conn.setup_signing(load_key(signing.key_file), sign_outgoing=signing.sign_outgoing,
+                               allow_unsigned_callback=lambda _mav, msg_id: _msg_name(msg_id) in allowed,
+                               initial_timestamp=clock_timestamp(), link_id=signing.link_id)
         self.device = device
         self.conn = conn
         self._deliver = deliver

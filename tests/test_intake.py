@@ -64,3 +64,50 @@ def test_the_sitl_takes_a_re_sent_target_as_the_one_it_has():
     arrivals = rover.legs_completed
     assert rover._guided_goto(np.array([0.01, 0.0]), 0.0)
     assert rover.leg is None and rover.legs_completed == arrivals              # already there: no arrival
+
+
+def test_planner_budget_bounds_a_plan_and_a_journaled_oversized_setting_is_refused_on_restore(tmp_path):
+    """At the config's bounds one plan stays within 64 MB (tracemalloc); a journal holding a
+    setting the bounds now refuse restarts with it refused and counted, not by dying."""
+    import json
+    import tracemalloc
+
+    import pytest
+
+    from robustloc.errors import ConfigError
+    from robustloc.service.config import MAX_CANDIDATES, PLAN_BUDGET
+
+    with pytest.raises(ConfigError, match="budget"):
+        ServiceConfig(criterion="lookahead-d", candidates=100_000)
+    for criterion, candidates in (("posterior-d", MAX_CANDIDATES), ("lookahead-d", PLAN_BUDGET // 20)):
+        (tmp_path / criterion).mkdir()
+        core, journal = _core(tmp_path / criterion)
+        try:
+            core.config = core.config.with_changes({"criterion": criterion, "candidates": candidates}, runtime_only=True)
+            rng = np.random.default_rng(1)
+            mav = _mav(1)
+            for k in range(30):   # a mission's worth of bearings: the source enters the graph
+                t = 1.0 + 0.1 * (k + 1)
+                x, y = 0.01 * (k + 1) * np.cos(0.3 * k), 0.01 * (k + 1) * np.sin(0.3 * k)
+                core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(t * 1000), x, y, 0, 0, 0, 0)), 10.0)
+                az = float(np.arctan2(1.0 - y, -x) + rng.normal(0, 0.05))
+                core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=az, frame="world", sigma=0.05,
+                                                       seq=k + 1).to_bytes(), 10.0)
+                core.flush(10.0)
+            tracemalloc.start()
+            core.plan(core.vehicles[1])
+            peak = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+            assert peak < 64e6, (criterion, peak)
+        finally:
+            journal.close()
+    # an old journal with what is now over the bounds
+    path = tmp_path / "old.db"
+    with Journal(path) as j:
+        j.append("config", {"config": {"criterion": "lookahead-d", "candidates": 100_000}, "reason": "request"})
+    config = ServiceConfig(vehicles=(1,), journal=str(path), autostart=False)
+    with Journal(path) as j:
+        core = ServiceCore(config, j, Outputs(), clock=lambda: 10.0)
+        assert core.config.candidates == 360 and core.counters["restore.config_refused"] == 1
+        assert "refused on restore" in core.rejections[-1]["reason"]
+    assert json.loads(json.dumps(core.state()["counters"]))["restore.config_refused"] == 1

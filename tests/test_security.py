@@ -249,3 +249,47 @@ def test_key_file_mode_0644_refused_with_one_line(tmp_path, caplog):
     for form in _secret_forms(key):
         for text in texts:
             assert form.decode("latin-1") not in text
+
+
+def test_the_sitl_signs_its_udp_link_too_an_unsigned_gcs_gets_no_effect(tmp_path):
+    """``--signing-key`` applies to every link of the SITL: over UDP (no Zenoh at all) an
+    unsigned pymavlink ground station's GUIDED and arm change nothing; a signed one is obeyed."""
+    from conftest import free_port
+    from robustloc.bridges.signing import clock_timestamp
+
+    key_file = generate_key_file(str(tmp_path / "mavlink.key"))
+    port = free_port("udp")
+    sim = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=3, udp=(f"udpout:127.0.0.1:{port}",)),
+                      signing=SigningConfig(key_file, timestamp_file=str(tmp_path / "sitl.ts")))
+
+    def gcs(signed: bool):
+        c = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190,
+                                       dialect="ardupilotmega")
+        if signed:
+            c.setup_signing(load_key(key_file), sign_outgoing=True, initial_timestamp=clock_timestamp())
+        return c
+
+    with sim:
+        unsigned = gcs(False)
+        try:
+            assert unsigned.wait_heartbeat(timeout=5) is not None   # it hears the rover (signed frames parse)
+            for _ in range(3):
+                unsigned.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                               GUIDED, 0, 0, 0, 0, 0)
+                unsigned.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:   # no effect at all, for 2 s
+                assert sim.state().mode != GUIDED and not sim.state().armed
+                time.sleep(0.05)
+        finally:
+            unsigned.close()
+        signed = gcs(True)
+        try:
+            assert signed.wait_heartbeat(timeout=5) is not None
+            signed.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                         GUIDED, 0, 0, 0, 0, 0)
+            assert wait_until(lambda: sim.state().mode == GUIDED, 5)
+            signed.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            assert wait_until(lambda: sim.state().armed, 5)
+        finally:
+            signed.close()
