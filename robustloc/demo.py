@@ -35,7 +35,7 @@ from robustloc.bridges import keys
 from robustloc.bridges.messages import Estimate
 from robustloc.bridges.vision import VisionBridge
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
-from robustloc.errors import RobustlocError
+from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.cli import add_common
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
@@ -104,15 +104,16 @@ class DemoResult:
 
 def run_demo_mission(opts: DemoOptions) -> DemoResult:
     scenario = load_scenario(opts.scenario)
-    opts.out.mkdir(parents=True, exist_ok=True)
     journal = opts.out / "journal.db"
-    for suffix in ("", "-wal", "-shm"):
-        p = Path(str(journal) + suffix)
-        if p.exists():
-            p.unlink()
+    # validated before anything is written
     config = ServiceConfig(prefix=opts.prefix, vehicles=(1,), scenario=opts.scenario, criterion=opts.criterion,
                            candidates=opts.candidates, estimator=opts.estimator, guard=opts.guard,
                            max_steps=opts.steps, journal=str(journal))
+    opts.out.mkdir(parents=True, exist_ok=True)
+    for suffix in ("", "-wal", "-shm", ".lock"):
+        p = Path(str(journal) + suffix)
+        if p.exists():
+            p.unlink()
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     truth: list[dict] = []
     last: dict[str, Any] = {}
@@ -246,7 +247,15 @@ def register(sub: Any) -> None:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    opts = DemoOptions(out=Path(args.out), camera=args.camera, steps=args.steps, seed=args.seed,
+    steps = args.steps if args.max_steps is None else args.max_steps   # --max-steps: serve's name for it
+    if steps < 1:
+        raise ConfigError(f"--steps must be a positive integer, got {steps}")
+    if args.seed < 0:
+        raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir() or any(p.exists() and not p.is_dir() for p in out.parents):
+        raise ConfigError(f"--out {out}: a file is in the way of that folder")
+    opts = DemoOptions(out=out, camera=args.camera, steps=steps, seed=args.seed,
                        scenario=args.scenario, criterion=args.criterion or "posterior-d",
                        candidates=args.candidates or 360, estimator=args.estimator or "graph",
                        guard=True if args.guard is None else args.guard, quiet=args.quiet,

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from robustloc.bridges.zenoh_session import add_zenoh_arguments
-from robustloc.errors import RobustlocError
+from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.config import load_config
 from robustloc.service.daemon import Service
 from robustloc.service.journal import open_existing
@@ -97,7 +97,8 @@ def run_serve(args: argparse.Namespace) -> int:
 
 
 def run_replay(args: argparse.Namespace) -> int:
-
+    if args.every < 1:
+        raise ConfigError(f"--every must be a positive integer, got {args.every}")
     config = load_config(args.config, {"journal": args.journal})
     with open_existing(args.journal) as journal:
         events = list(journal.events())
@@ -106,7 +107,7 @@ def run_replay(args: argparse.Namespace) -> int:
     if not snaps:
         print(f"{args.journal}: {len(events)} events, no bearing")
         return 0
-    every = max(1, args.every)
+    every = args.every
     if not args.json:
         print(f"{'update':>6} {'bearings':>8} {'source x':>10} {'source y':>10} {'sigma_max':>10}  state")
     for i, s in enumerate(snaps):

@@ -64,6 +64,13 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     if args.no_zenoh and not args.udp:
         raise ConfigError("sim: with --no-zenoh give at least one --udp device")
+    if args.seed is not None and args.seed < 0:
+        raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration}")
+    if not 1 <= args.vehicle <= 254:
+        raise ConfigError(f"--vehicle must be a MAVLink system id in 1..254 (255 is a ground station's), "
+                          f"got {args.vehicle}")
     config = SitlConfig(vehicle=args.vehicle, seed=args.seed, lockstep=args.lockstep, tick_us=LOCKSTEP_TICK_US,
                         udp=tuple(args.udp), prefix=args.prefix, camera=args.camera, params=tuple(args.param))
     stop = threading.Event()
