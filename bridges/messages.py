@@ -228,7 +228,7 @@ class Estimate(_Message):
     poses: {vehicle: (x m, y m, theta rad)} world frame. criterion / criterion_value: name
     and value of the design criterion at this step (value None if not computed).
     observable: source constrained by the measurements; reason: why not (or "").
-    timings: {stage: seconds}.
+    timings: {stage: milliseconds} (``update_ms``, ``plan_ms``, ...).
     """
 
     TYPE: ClassVar[str] = "estimate"

@@ -10,7 +10,7 @@ Threads (STYLE §1: the only module with sessions, threads and an event loop):
 Queryables under ``<prefix>/service/``: ``state`` and ``health`` are answered from the
 callback with a snapshot the worker refreshes (no GTSAM); ``config`` and ``mission``
 with a payload are handed to the worker and answered by it. A liveliness token
-``<prefix>/service/alive`` announces the service.
+``<prefix>/liveliness/service`` announces the service.
 
 ``Service`` is a context manager; ``stop()`` (also on SIGTERM / Ctrl-C in ``serve``)
 finishes the current update, flushes the journal and closes the session.
