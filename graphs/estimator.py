@@ -42,6 +42,7 @@ import numpy as np
 
 from robustloc.errors import EstimationError, InputError, ObservabilityError
 from robustloc.graphs.criteria import angular_spread, pseudo_linear_estimate, uncertainty_covariance
+from robustloc.graphs.archive import GROWTH, BearingArchive, RandomWalk, Rows, floored_step_covariance
 from robustloc.graphs.batch import range_profile, solve_source, source_chi2
 from robustloc.graphs.keys import SOURCE_KEY, describe_key, pose_key  # noqa: F401 (public here too)
 from robustloc.graphs.factors import (ROBUST_LOSSES, azimuth_factor, bearing_noise, body_bearing_factor,
@@ -50,9 +51,6 @@ from robustloc.graphs.models import MotionNoise, azimuth_gradient, check_angle, 
 
 log = logging.getLogger(__name__)
 
-#: archived bearings enter as one-row unary source factors; every ARCHIVE_CHUNK of them are
-#: merged into the one 2-row linear archive factor (see GraphEstimator._linear_chunk)
-ARCHIVE_CHUNK = 16
 #: a pose keeps at most this many bearings as window factors; more (a goniometer
 #: streaming while the robot stands) go straight to the archive, with the pose fixed at
 #: its estimate, so the window's size does not grow with the bearing rate
@@ -172,9 +170,7 @@ class EstimateSnapshot:
     failure: str = ""
 
 
-#: growth of the append-only arrays when full (amortised O(1) appends; at most a quarter
-#: of the memory is slack, not the half to all of it that doubling leaves)
-GROWTH = 0.25
+_Rows = Rows
 
 
 def _no_baseline(n: int) -> str:
@@ -497,12 +493,13 @@ class GraphEstimator(_EstimatorBase):
     Window: poses younger than ``lag`` updates are variables of an
     ``IncrementalFixedLagSmoother``; the source is re-stamped every update so it never
     leaves. Before a pose leaves the window its bearing factors are *archived*: removed
-    from the window and folded into one vectorised unary factor on the source that keeps
-    the pose at its estimate and adds the pose's marginal uncertainty to the bearing noise
-    (``sigma_eff^2 = sigma^2 + g^T Sigma_u g``). The marginalised poses then carry only
-    odometry (linear in the translations), so marginalisation bakes in no stale
-    linearisation of the bearings, and every archived bearing stays exact and
-    relinearisable in the source. Per-update cost is flat in the number of poses.
+    from the window and kept as rows of the vehicle's :class:`BearingArchive`, one
+    Gaussian factor on (source, the vehicle's oldest window pose) rebuilt at the current
+    estimate every update; it keeps the correlation the random walk of the positions
+    creates between archived bearings and the window (see :mod:`robustloc.graphs.archive`).
+    The marginalised poses then carry only odometry (linear in the translations), so
+    marginalisation bakes in no stale linearisation of the bearings. Per-update cost: the
+    window's, plus O(K) vectorised numpy for the archive factor.
     """
 
     name = "graph"
@@ -518,11 +515,9 @@ class GraphEstimator(_EstimatorBase):
         self._entered = False
         self._pose_tick: dict[int, float] = {}            # keys in the window -> insertion tick
         self._window: dict[int, list[tuple[BearingRecord, int]]] = {}  # pose key -> (rec, factor index)
-        self._archive_new: list[tuple[np.ndarray, float, float]] = []   # (u, m, sigma) to add
-        self._singles: list[tuple[np.ndarray, float, float, int]] = []  # committed, with factor index
-        # merged archive: rows (u_x, u_y, m, sigma) and (s0 (2,), factor index) of its one linear factor
-        self._archive_rows: _Rows | None = None
-        self._chunk: tuple[np.ndarray, int] | None = None
+        self._walks: dict[int, RandomWalk] = {}           # vehicle -> dead reckoning, S_k
+        self._archives: dict[int, BearingArchive] = {}    # vehicle -> archived bearings
+        self._chunks: dict[int, int] = {}                 # vehicle -> factor index of its archive factor
         self._source: np.ndarray | None = None
         self._source_cov: np.ndarray | None = None
         self.last_failure = ""
@@ -552,6 +547,8 @@ class GraphEstimator(_EstimatorBase):
         start = self.tracks[vehicle].poses[0]
         key = pose_key(vehicle, 0)
         c = self.config
+        self._walks[vehicle] = RandomWalk(start[:2], c.start_position_std)
+        self._archives[vehicle] = BearingArchive()
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.start_position_std, c.start_position_std,
                                                             c.start_heading_std]))
         self._pending.append((gtsam.PriorFactorPose2(key, gtsam.Pose2(*start), noise), ("prior",)))
@@ -560,6 +557,7 @@ class GraphEstimator(_EstimatorBase):
     def _on_odometry(self, vehicle: int, index: int, d: np.ndarray, heading: float) -> None:
         a, b = pose_key(vehicle, index - 1), pose_key(vehicle, index)
         f = odometry_factor(a, b, d, heading, self.config.motion, self.config.odometry_heading_std)
+        self._walks[vehicle].add_step(d, floored_step_covariance(self.config.motion, d))
         self._pending.append((f, ("odometry",)))
         self._values.insert(b, gtsam.Pose2(*self.tracks[vehicle].poses[index]))
 
@@ -637,7 +635,7 @@ class GraphEstimator(_EstimatorBase):
             self._pending.append((self._bearing_factor(rec), ("bearing", rec)))
             self._pending_on[key] = self._pending_on.get(key, 0) + 1
         else:  # its pose already left the window: straight into the archive
-            self._archive_record(rec, None)
+            self._archive_record(rec)
 
     def _stays_in_window(self, key: int, tick: float) -> bool:
         """True when pose ``key`` is still in the window after the update at ``tick`` (a
@@ -648,68 +646,43 @@ class GraphEstimator(_EstimatorBase):
         return t is not None and t > tick - self.config.lag + 1.0
 
     # -- archive -------------------------------------------------------------------------
-    def _archive_record(self, rec: BearingRecord, pose_cov: np.ndarray | None) -> None:
-        pose = self.tracks[rec.vehicle].poses[rec.pose_index]
-        m = self.world_azimuth(rec)
-        var = rec.sigma**2
-        if rec.frame == "body":
-            var += self.config.odometry_heading_std**2
-        if pose_cov is not None and self._source is not None:
-            from robustloc.graphs.models import azimuth_gradient
-            g = azimuth_gradient(self._source, pose[:2])
-            c, s = math.cos(pose[2]), math.sin(pose[2])
-            r = np.array([[c, -s], [s, c]])
-            var += float(g @ (r @ pose_cov[:2, :2] @ r.T) @ g)
-        self._archive_new.append((np.asarray(pose[:2], dtype=float).copy(), float(m), math.sqrt(var)))
+    def _archive_record(self, rec: BearingRecord) -> None:
+        var = rec.sigma**2 + (self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0)
+        self._archives[rec.vehicle].add(rec.pose_index, self.world_azimuth(rec), math.sqrt(var))
 
-    @staticmethod
-    def _archive_factor(data: tuple[np.ndarray, float, float], loss: str = "none", k: float = 3.0) -> gtsam.CustomFactor:
-        """One archived bearing ``(u, m, sigma)`` as a unary factor on the source: its exact
-        1-row azimuth residual with the pose fixed at ``u``. Error-only calls
-        (IncrementalFixedLagSmoother reports the whole graph's error every update;
-        Gauss-Newton never uses it) return the value of the last linearisation.
-        """
-        u, m, sig = np.asarray(data[0], dtype=float), float(data[1]), float(data[2])
-        noise = bearing_noise(sig, loss, k)
-        last = [None]
+    def _anchors(self) -> dict[int, int]:
+        """Each vehicle's oldest pose in the window after this update (window keys and
+        pending values)."""
+        out: dict[int, int] = {}
+        keys = list(self._pose_tick) + list(self._values.keys())
+        mask = (1 << 32) - 1
+        for key in keys:
+            idx = gtsam.Symbol(key).index()
+            v, i = idx >> 32, idx & mask
+            if i < out.get(v, 1 << 62):
+                out[v] = i
+        return out
 
-        def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
-            if jacobians is None and last[0] is not None:
-                return last[0]
-            d = values.atPoint2(SOURCE_KEY) - u
-            rho2 = d[0] * d[0] + d[1] * d[1]
-            e = math.atan2(d[1], d[0]) - m
-            e = e - 2.0 * math.pi * math.floor((e + math.pi) / (2.0 * math.pi))
-            if jacobians is not None:
-                jacobians[0] = np.array([[-d[1] / rho2, d[0] / rho2]])
-            last[0] = np.array([e])
-            return last[0]
-
-        return gtsam.CustomFactor(noise, [SOURCE_KEY], error)
-
-    @staticmethod
-    def _linear_chunk(data: np.ndarray, s0: np.ndarray, loss: str = "none", k: float = 3.0) -> gtsam.LinearContainerFactor:
-        """All merged archived bearings ``data`` linearised at the source value ``s0``: the
-        thin QR of the whitened K-row Jacobian ``J = Q R`` gives the 2-row Gaussian
-        ``|R d + Q^T r|^2`` with the same normal equations; as a ``LinearContainerFactor``
-        GTSAM carries it in C++ at no per-update cost, whatever K. It is rebuilt (O(K)
-        numpy) at the current estimate when singles are merged in (every ARCHIVE_CHUNK
-        archived bearings) and whenever the source has moved more than the
-        relinearisation threshold from ``s0``, so it is never stale by more than that. With a
-        robust loss, each row carries its IRLS weight at ``s0`` (rebuilt with the chunk)."""
-        u, m, sig = data[:, :2], data[:, 2], data[:, 3]
-        d = s0 - u
-        e = np.arctan2(d[:, 1], d[:, 0]) - m
-        e = (e - 2.0 * np.pi * np.floor((e + np.pi) / (2.0 * np.pi))) / sig
-        jac = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.sum(d * d, axis=1)[:, None] / sig[:, None]
-        if loss != "none":
-            w = np.sqrt(robust_weight(e, loss, k))
-            e, jac = e * w, jac * w[:, None]
-        q, r = np.linalg.qr(jac)
-        jf = gtsam.JacobianFactor(SOURCE_KEY, r, -(q.T @ e), gtsam.noiseModel.Unit.Create(2))
-        lin = gtsam.Values()
-        lin.insert(SOURCE_KEY, np.asarray(s0, dtype=float))
-        return gtsam.LinearContainerFactor(jf, lin)
+    def _archive_factors(self, source: np.ndarray, values: gtsam.Values | None = None) -> list[tuple[int, object]]:
+        """(vehicle, factor) of every non-empty archive at ``source`` and its anchor's
+        current estimate (from ``values`` when the anchor is new, else the smoother)."""
+        out = []
+        anchors = self._anchors()
+        for v, arc in self._archives.items():
+            if not len(arc) or v not in anchors:
+                continue
+            a = anchors[v]
+            key = pose_key(v, a)
+            if values is not None and values.exists(key):
+                p = values.atPose2(key)
+            elif self._values.exists(key):
+                p = self._values.atPose2(key)
+            else:
+                p = self._smoother.calculateEstimatePose2(key)
+            pose = np.array([p.x(), p.y(), p.theta()])
+            out.append((v, arc.factor(self._walks[v], a, pose, source, SOURCE_KEY, key,
+                                      self.config.robust_loss, self.config.robust_k)))
+        return out
 
     def _archive_leaving(self, removals: list[int]) -> bool:
         """Move bearings of poses about to leave the window into the archive."""
@@ -719,12 +692,8 @@ class GraphEstimator(_EstimatorBase):
         for key in leaving:
             entries = self._window.pop(key, [])
             if entries:
-                try:
-                    cov = np.asarray(self._smoother.marginalCovariance(key))
-                except RuntimeError:
-                    cov = None
                 for rec, idx in entries:
-                    self._archive_record(rec, cov)
+                    self._archive_record(rec)
                     removals.append(idx)
                 changed = True
             del self._pose_tick[key]
@@ -803,7 +772,7 @@ class GraphEstimator(_EstimatorBase):
         else:
             # the range must be bounded on both sides: chi^2 at (1 +- entry_rel_range_std)
             # times the range (from the latest position) at least ENTRY_CHI2 above the optimum
-            f = (1.0 + c.entry_rel_range_std, 1.0 / (1.0 + c.entry_rel_range_std))
+            f = (1.0 + 2.0 * c.entry_rel_range_std, 1.0 / (1.0 + 2.0 * c.entry_rel_range_std))
             prof = range_profile(u[keep], m[keep], sig[keep], u[-1], sol.source, f, c.robust_loss, c.robust_k)
             rise = float(np.min(prof) - source_chi2(sol.source, u[keep], m[keep], sig[keep], c.robust_loss,
                                                     c.robust_k))
@@ -852,7 +821,7 @@ class GraphEstimator(_EstimatorBase):
                     graph.add(self._bearing_factor(rec))
                     tags.append(("bearing", rec))
                 else:
-                    self._archive_record(rec, None)
+                    self._archive_record(rec)
         if self._entered or entering:
             stamps[SOURCE_KEY] = self._tick
             self._archive_leaving(removals)
@@ -860,33 +829,14 @@ class GraphEstimator(_EstimatorBase):
             horizon = self._tick - self.config.lag + 1.0
             for k in [k for k, t in self._pose_tick.items() if t <= horizon]:
                 del self._pose_tick[k]
-        merged = 0
         if self._entered or entering:
-            # every ARCHIVE_CHUNK singles become one linear chunk at the current estimate,
-            # and chunks whose linearisation point is stale are rebuilt (one removal each
-            # time, so the source's Python factors are relinearised rarely, not every update)
+            # the archive factors move with the anchors: rebuilt at the current estimate
             s_now = self._source if self._source is not None else np.asarray(initial, dtype=float)
-            merging = len(self._singles) + len(self._archive_new) >= ARCHIVE_CHUNK
-            stale = self._chunk is not None and np.hypot(*(self._chunk[0] - s_now)) > self.config.relinearize_threshold
-            if merging or stale:
-                if merging:
-                    merged = len(self._singles)
-                    removals.extend(sg[3] for sg in self._singles)
-                    rows = [(sg[0][0], sg[0][1], sg[1], sg[2]) for sg in self._singles]
-                    rows += [(a[0][0], a[0][1], a[1], a[2]) for a in self._archive_new]
-                    for row in rows:   # in place, amortised O(1) a row (a failed commit rebuilds all)
-                        if self._archive_rows is None:
-                            self._archive_rows = _Rows(np.array(row, dtype=float))
-                        else:
-                            self._archive_rows.append(row)
-                if self._chunk is not None:
-                    removals.append(self._chunk[1])
-                graph.add(self._linear_chunk(self._archive_rows.array, s_now, self.config.robust_loss,
-                                             self.config.robust_k))
-                tags.append(("chunk", s_now.copy()))
-            for data in ([] if merging else self._archive_new):
-                graph.add(self._archive_factor(data, self.config.robust_loss, self.config.robust_k))
-                tags.append(("single", data))
+            for v, f in self._archive_factors(s_now, values):
+                if v in self._chunks:
+                    removals.append(self._chunks[v])
+                graph.add(f)
+                tags.append(("chunk", v))
         try:
             self._smoother.update(graph, values, stamps, removals)
             result = self._smoother.getISAM2Result()
@@ -901,21 +851,14 @@ class GraphEstimator(_EstimatorBase):
         for key in latest:
             if key in self._pose_tick:
                 self._pose_tick[key] = self._tick
-        new_singles: list = []
         for k in self._values.keys():
             self._pose_tick[k] = self._tick
         for tag, idx in zip(tags, indices):
             if tag[0] == "bearing":
                 rec = tag[1]
                 self._window.setdefault(pose_key(rec.vehicle, rec.pose_index), []).append((rec, idx))
-            elif tag[0] == "single":
-                new_singles.append((*tag[1], idx))
             elif tag[0] == "chunk":
-                self._chunk = (tag[1], idx)
-        if merged:
-            self._singles = self._singles[merged:]
-        self._singles.extend(new_singles)
-        self._archive_new = []
+                self._chunks[tag[1]] = idx
         self._pending_on = {}
         self._pending, self._values = [], gtsam.Values()
         if entering:
@@ -934,15 +877,11 @@ class GraphEstimator(_EstimatorBase):
         """Every bearing in the graph as (u (K, 2), world azimuth (K,), sigma (K,)): the
         archive's rows (poses fixed, effective sigmas) and the window's at their estimates."""
         parts_u, parts_m, parts_s = [], [], []
-        if self._archive_rows is not None:
-            a = self._archive_rows.array
-            parts_u.append(a[:, :2])
-            parts_m.append(a[:, 2])
-            parts_s.append(a[:, 3])
-        if self._singles:
-            parts_u.append(np.array([sg[0] for sg in self._singles]))
-            parts_m.append(np.array([sg[1] for sg in self._singles]))
-            parts_s.append(np.array([sg[2] for sg in self._singles]))
+        for arc in self._archives.values():
+            if len(arc) and arc.last is not None:
+                parts_u.append(arc.last[0])
+                parts_m.append(arc.last[1])
+                parts_s.append(arc.last[2])
         recs = [rec for entries in self._window.values() for rec, _idx in entries]
         if recs:
             parts_u.append(np.array([self.tracks[r.vehicle].poses[r.pose_index][:2] for r in recs]))
@@ -1039,16 +978,10 @@ class GraphEstimator(_EstimatorBase):
             for rec, _idx in entries:
                 graph.add(self._bearing_factor(rec))
                 tags.append(("bearing", rec))
-        rows = [(sg[0][0], sg[0][1], sg[1], sg[2]) for sg in self._singles]
-        for row in rows:
-            if self._archive_rows is None:
-                self._archive_rows = _Rows(np.array(row, dtype=float))
-            else:
-                self._archive_rows.append(row)
         s0 = np.asarray(source, dtype=float)
-        if self._archive_rows is not None:
-            graph.add(self._linear_chunk(self._archive_rows.array, s0, c.robust_loss, c.robust_k))
-            tags.append(("chunk", s0.copy()))
+        for v, f in self._archive_factors(s0, values):
+            graph.add(f)
+            tags.append(("chunk", v))
         try:
             smoother.update(graph, values, stamps)
             indices = list(smoother.getISAM2Result().getNewFactorsIndices())
@@ -1057,14 +990,14 @@ class GraphEstimator(_EstimatorBase):
                         str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
             return
         self._smoother = smoother
-        self._singles, self._chunk = [], None
+        self._chunks = {}
         window: dict[int, list] = {}
         for tag, i in zip(tags, indices):
             if tag[0] == "bearing":
                 rec = tag[1]
                 window.setdefault(pose_key(rec.vehicle, rec.pose_index), []).append((rec, i))
             elif tag[0] == "chunk":
-                self._chunk = (tag[1], i)
+                self._chunks[tag[1]] = i
         self._window = window
         self._refresh_estimates(full=True)
         self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
@@ -1084,7 +1017,8 @@ class GraphEstimator(_EstimatorBase):
         self._smoother = self._new_smoother()
         self._pending, self._values = [], gtsam.Values()
         self._window, self._pose_tick = {}, {}
-        self._archive_new, self._singles, self._chunk, self._archive_rows = [], [], None, None
+        self._archives = {v: BearingArchive() for v in self.tracks}
+        self._chunks = {}
         self._pending_on = {}
         self._entered = False
         self._source = self._source_cov = None
@@ -1157,7 +1091,7 @@ class GraphEstimator(_EstimatorBase):
 
     @property
     def archived_bearings(self) -> int:
-        return (len(self._archive_rows) if self._archive_rows is not None else 0) + len(self._singles)
+        return sum(len(a) for a in self._archives.values())
 
     def joint_covariance(self, vehicle: int) -> np.ndarray | None:
         """(4, 4) joint covariance of (u_K, s) in the world frame, from iSAM2.
