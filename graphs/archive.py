@@ -19,9 +19,9 @@ So every archived bearing is one row of a factor on (source, anchor): residual
 ``wrap(atan2(s - E[u_k | u_A]) - m_k) / sigma_k`` with
 ``sigma_k^2 = sigma^2 + g_k^T B_k g_k``. The common random walk up to the anchor enters
 exactly, through the anchor variable; only the bridge part is treated per bearing.
-The rows are stacked, whitened and reduced by a thin QR to one 5-column Gaussian
-factor (2 source + 3 pose columns), rebuilt at the current estimate every update in
-O(K) numpy (the anchor moves with the window).
+The rows are stacked, whitened and reduced to the square root of their normal
+equations, one Gaussian factor with 2 source + 3 pose columns, rebuilt at the current
+estimate every update in O(K) vectorised numpy (the anchor moves with the window).
 """
 
 from __future__ import annotations
@@ -94,7 +94,9 @@ class RandomWalk:
 
 
 class BearingArchive:
-    """Archived bearings of one vehicle: rows (pose index, world azimuth rad, sigma rad)."""
+    """Archived bearings of one vehicle: rows (pose index, world azimuth rad, sigma rad,
+    DR_x, DR_y, S_xx, S_xy, S_yy) -- the pose's dead reckoning and walk covariance are
+    copied in at archiving, so a factor build touches only these rows."""
 
     def __init__(self) -> None:
         self.rows: Rows | None = None
@@ -104,8 +106,9 @@ class BearingArchive:
     def __len__(self) -> int:
         return 0 if self.rows is None else len(self.rows)
 
-    def add(self, pose_index: int, azimuth: float, sigma: float) -> None:
-        row = (float(pose_index), float(azimuth), float(sigma))
+    def add(self, walk: RandomWalk, pose_index: int, azimuth: float, sigma: float) -> None:
+        dr, cov = walk.dr[pose_index], walk.cum[pose_index]
+        row = (float(pose_index), float(azimuth), float(sigma), dr[0], dr[1], cov[0], cov[1], cov[3])
         if self.rows is None:
             self.rows = Rows(np.array(row))
         else:
@@ -115,40 +118,57 @@ class BearingArchive:
                loss: str = "none", k: float = 3.0) -> gtsam.LinearContainerFactor:
         """The archive as one Gaussian factor on (source, anchor pose), linearised at
         ``source`` (2,) and ``anchor_pose`` (x, y, theta); robust IRLS weights at that
-        point. Anchor columns are in the Pose2 tangent (body frame)."""
+        point. Anchor columns are in the Pose2 tangent (body frame). With y = S_k g:
+        ``E[u_k | u_A] = DR_k + S_k S_A^-1 (u_A - DR_A)``, ``g^T B_k g = g.y - y^T S_A^-1 y``,
+        d residual / d u_A = ``-y^T S_A^-1`` (k <= A; for k > A: ``u_A - DR_A``,
+        ``g.y - g^T S_A g`` and ``-g``)."""
         a = self.rows.array
-        idx = a[:, 0].astype(int)
         z, sig0 = a[:, 1], a[:, 2]
-        s_all = walk.cum.array.reshape(-1, 2, 2)
-        dr_all = walk.dr.array
-        s_a = s_all[anchor]
+        s00, s01, s11 = a[:, 5], a[:, 6], a[:, 7]
+        before = a[:, 0] <= anchor
+        s_a = walk.covariance(anchor)
         s_a_inv = np.linalg.inv(s_a)
-        sk = s_all[idx]                                              # (K, 2, 2)
-        before = (idx <= anchor)[:, None, None]
-        ck = np.where(before, sk @ s_a_inv, np.eye(2))               # E[u_k | u_A] slope
-        bk = np.where(before, sk - ck @ sk, sk - s_a)                # bridge covariance
-        bk = 0.5 * (bk + np.swapaxes(bk, 1, 2))
         ua = np.asarray(anchor_pose, dtype=float)
-        ubar = dr_all[idx] + np.einsum("kab,b->ka", ck, ua[:2] - dr_all[anchor])
-        d = np.asarray(source, dtype=float) - ubar
-        rho2 = np.maximum(np.sum(d * d, axis=1), 1e-300)
-        g = np.stack([-d[:, 1], d[:, 0]], axis=1) / rho2[:, None]
-        sig = np.sqrt(sig0**2 + np.maximum(np.einsum("ka,kab,kb->k", g, bk, g), 0.0))
-        e = np.arctan2(d[:, 1], d[:, 0]) - z
+        shift = ua[:2] - walk.dr[anchor]
+        v = s_a_inv @ shift
+        ux = a[:, 3] + np.where(before, s00 * v[0] + s01 * v[1], shift[0])
+        uy = a[:, 4] + np.where(before, s01 * v[0] + s11 * v[1], shift[1])
+        src = np.asarray(source, dtype=float)
+        dx, dy = src[0] - ux, src[1] - uy
+        rho2 = np.maximum(dx * dx + dy * dy, 1e-300)
+        gx, gy = -dy / rho2, dx / rho2
+        yx, yy = s00 * gx + s01 * gy, s01 * gx + s11 * gy
+        gsg = gx * yx + gy * yy
+        i00, i01, i11 = s_a_inv[0, 0], s_a_inv[0, 1], s_a_inv[1, 1]
+        ysy = i00 * yx * yx + 2.0 * i01 * yx * yy + i11 * yy * yy
+        gag = s_a[0, 0] * gx * gx + 2.0 * s_a[0, 1] * gx * gy + s_a[1, 1] * gy * gy
+        bridge = np.maximum(np.where(before, gsg - ysy, gsg - gag), 0.0)
+        sig = np.sqrt(sig0 * sig0 + bridge)
+        e = np.arctan2(dy, dx) - z
         e = (e - 2.0 * np.pi * np.floor((e + np.pi) / (2.0 * np.pi))) / sig
+        jux = np.where(before, -(i00 * yx + i01 * yy), -gx)           # d e / d u_A (world), unwhitened
+        juy = np.where(before, -(i01 * yx + i11 * yy), -gy)
         c, s = math.cos(ua[2]), math.sin(ua[2])
-        rot = np.array([[c, -s], [s, c]])
-        jac = np.zeros((len(z), 5))
-        jac[:, :2] = g / sig[:, None]
-        jac[:, 2:4] = -np.einsum("ka,kab->kb", g, ck) @ rot / sig[:, None]
+        jac = np.empty((4, len(z)))                                    # columns: s_x, s_y, anchor tangent x, y
+        jac[0], jac[1] = gx / sig, gy / sig
+        jac[2] = (jux * c + juy * s) / sig                             # world -> body tangent: J R
+        jac[3] = (-jux * s + juy * c) / sig
         if loss != "none":
             w = np.sqrt(robust_weight(e, loss, k))
-            e, jac = e * w, jac * w[:, None]
-        q, r = np.linalg.qr(jac)
-        jf = gtsam.JacobianFactor(source_key, r[:, :2], anchor_key, r[:, 2:], -(q.T @ e),
+            e, jac = e * w, jac * w
+        # |J d + e|^2 = d^T H d + 2 (J^T e)^T d + const; its square root R (R^T R = H,
+        # eigen-decomposition: H may be rank deficient) carries the same normal equations
+        h = jac @ jac.T
+        lam, vec = np.linalg.eigh(h)
+        ok = lam > 1e-12 * max(lam[-1], 1e-300)
+        r4 = np.sqrt(lam[ok])[:, None] * vec[:, ok].T
+        b = -(vec[:, ok].T @ (jac @ e)) / np.sqrt(lam[ok])
+        r = np.zeros((r4.shape[0], 5))
+        r[:, :4] = r4
+        jf = gtsam.JacobianFactor(source_key, r[:, :2], anchor_key, r[:, 2:], b,
                                   gtsam.noiseModel.Unit.Create(r.shape[0]))
         lin = gtsam.Values()
-        lin.insert(source_key, np.asarray(source, dtype=float))
+        lin.insert(source_key, src)
         lin.insert(anchor_key, gtsam.Pose2(*ua))
-        self.last = (ubar, z.copy(), sig)
+        self.last = (np.stack([ux, uy], axis=1), z.copy(), sig)
         return gtsam.LinearContainerFactor(jf, lin)

@@ -648,7 +648,7 @@ class GraphEstimator(_EstimatorBase):
     # -- archive -------------------------------------------------------------------------
     def _archive_record(self, rec: BearingRecord) -> None:
         var = rec.sigma**2 + (self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0)
-        self._archives[rec.vehicle].add(rec.pose_index, self.world_azimuth(rec), math.sqrt(var))
+        self._archives[rec.vehicle].add(self._walks[rec.vehicle], rec.pose_index, self.world_azimuth(rec), math.sqrt(var))
 
     def _anchors(self) -> dict[int, int]:
         """Each vehicle's oldest pose in the window after this update (window keys and
