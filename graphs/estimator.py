@@ -31,6 +31,7 @@ changes nothing.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import re
@@ -58,6 +59,13 @@ MAX_WINDOW_BEARINGS_PER_POSE = 4
 #: the source enters when the range profile's chi^2 rises by this much at
 #: (1 +- entry_rel_range_std) times the maximum-likelihood range (about 2 sigma each side)
 ENTRY_CHI2 = 4.0
+#: if the gate refuses at least LOCKOUT_REFUSED of the last LOCKOUT_WINDOW bearings, the
+#: estimate is what is wrong: the estimator restarts from its records (re-entry, gate reset)
+LOCKOUT_WINDOW = 10
+#: fewest bearings (after the gate) the source enters with: at least 3 degrees of freedom
+#: left in its fit, so one early bearing cannot place it alone
+MIN_ENTRY_BEARINGS = 5
+LOCKOUT_REFUSED = 5
 @dataclass(frozen=True)
 class EstimatorConfig:
     """Noise model and policy of an estimator.
@@ -526,6 +534,10 @@ class GraphEstimator(_EstimatorBase):
         self.outliers = 0
         self.outlier_indices: list[int] = []
         self._outlier_set: set[int] = set()
+        self._gate_recent: collections.deque = collections.deque(maxlen=LOCKOUT_WINDOW)
+        #: restarts from the records because the gate refused most new bearings (the
+        #: estimate, not the data, was wrong)
+        self.restarts = 0
         #: smoother rebuilds at a re-solved source (the incremental solution was stuck)
         self.resolves = 0
         self._entry_try: tuple | None = None      # (bearings, estimate, cov, reason) of the last entry test
@@ -626,7 +638,9 @@ class GraphEstimator(_EstimatorBase):
     def _on_bearing(self, rec: BearingRecord) -> None:
         if not self._entered:
             return   # waits in the log (bearings[_pending_from:]) until the source enters
-        if self._is_outlier(rec):
+        refused = self._is_outlier(rec)
+        self._gate_recent.append(refused)
+        if refused:
             self._count_outlier(len(self.bearings))
             return
         key = pose_key(rec.vehicle, rec.pose_index)
@@ -715,6 +729,15 @@ class GraphEstimator(_EstimatorBase):
             entering = reason == ""
         try:
             self._commit(entering, entry[0] if entering else None, entry[3] if entering else ())
+            if self._entered and sum(self._gate_recent) >= LOCKOUT_REFUSED:
+                log.warning("the gate refused %d of the last %d bearings: restarting from the records",
+                            sum(self._gate_recent), len(self._gate_recent))
+                self.restarts += 1
+                self._rollback()
+                entry = self._entry_test()
+                reason = entry[2]
+                if reason == "":
+                    self._commit(True, entry[0], entry[3])
             if self._entered:
                 self._check_stuck()
         except EstimationError as exc:
@@ -765,7 +788,9 @@ class GraphEstimator(_EstimatorBase):
         rng = float(np.linalg.norm(sol.source - u[-1]))
         lam = np.linalg.eigvalsh(cov_ml)[-1] if cov_ml is not None else math.inf
         rel = math.sqrt(lam) / max(rng, 1e-12) if lam >= 0 else math.inf
-        if keep.sum() < 2 or ahead.mean() < 0.5:
+        if keep.sum() < MIN_ENTRY_BEARINGS:
+            why = f"need {MIN_ENTRY_BEARINGS} bearings that agree to enter the source, have {int(keep.sum())}"
+        elif ahead.mean() < 0.5:
             why = "estimate lies behind the bearings"
         elif not (math.isfinite(rel) and rel <= c.entry_rel_range_std):
             why = f"range not yet resolved: std/range {rel:.2f} > {c.entry_rel_range_std:.2f}"
@@ -1007,11 +1032,11 @@ class GraphEstimator(_EstimatorBase):
     def _rollback(self) -> None:
         """Rebuild a working smoother from the records after GTSAM refused an update.
 
-        Window poses are re-added from their estimates (prior on each vehicle's oldest
-        window pose, then its odometry); archived bearings and committed window bearings
-        are re-added when the source was in; the failed update's bearings are kept in the
-        records (nothing accepted is lost) and go back to the pending list with the source
-        out of the graph, so they re-enter through the observability check.
+        Window poses are re-added from their estimates (on each vehicle's oldest window
+        pose the exact marginal of the older chain, :meth:`_window_prior`, then the
+        odometry); every bearing is kept in the records (nothing accepted is lost) and goes
+        back to the pending list with the source out of the graph, so they re-enter
+        through the entry test, the gate's earlier verdicts forgotten.
         """
         c = self.config
         self._smoother = self._new_smoother()
@@ -1023,15 +1048,17 @@ class GraphEstimator(_EstimatorBase):
         self._entered = False
         self._source = self._source_cov = None
         self._pending_from = 0
+        self._outlier_set, self.outlier_indices, self.outliers = set(), [], 0
+        self._gate_recent.clear()
+        self._entry_try, self._entry_mark, self._check_mark = None, 0, 0
+        self._source_prior = None
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         lo = max(0, int(self.config.lag) - 2)
         for v, tr in self.tracks.items():
             first = max(0, tr.last - lo)
             key = pose_key(v, first)
-            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.start_position_std, c.start_position_std,
-                                                                c.start_heading_std]))
-            graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(*tr.poses[first]), noise))
+            graph.add(self._window_prior(v, first))
             values.insert(key, gtsam.Pose2(*tr.poses[first]))
             for k in range(first + 1, tr.last + 1):
                 d, h = tr.steps[k - 1]
@@ -1048,9 +1075,7 @@ class GraphEstimator(_EstimatorBase):
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
             for v, tr in self.tracks.items():
                 key = pose_key(v, tr.last)
-                noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.start_position_std, c.start_position_std,
-                                                                    c.start_heading_std]))
-                graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(*tr.poses[tr.last]), noise))
+                graph.add(self._window_prior(v, tr.last))
                 values.insert(key, gtsam.Pose2(*tr.poses[tr.last]))
             stamps = {k: self._tick for k in values.keys()}
             self._smoother.update(graph, values, stamps)
