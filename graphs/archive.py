@@ -157,8 +157,8 @@ class BearingArchive:
         # keyframes: the start, interior quantiles of tr(S), the anchor
         tr_s = cum[:anchor + 1, 0] + cum[:anchor + 1, 3]
         targets = tr_s[0] + (tr_s[-1] - tr_s[0]) * np.arange(1, KEYFRAMES + 1) / (KEYFRAMES + 1)
-        inner = np.unique(np.clip(np.searchsorted(tr_s, targets), 1, max(anchor - 1, 1)))
-        inner = inner[(inner > 0) & (inner < anchor)]
+        inner = np.clip(np.searchsorted(tr_s, targets), 1, max(anchor - 1, 1))   # sorted
+        inner = inner[np.r_[True, np.diff(inner) > 0] & (inner > 0) & (inner < anchor)]
         kf = np.r_[0, inner, anchor]
         nk = len(inner)
         seg = np.clip(np.searchsorted(kf, p, side="left"), 1, len(kf) - 1)   # row in (kf[n-1], kf[n]]

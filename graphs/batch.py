@@ -63,28 +63,31 @@ def source_chi2(s: np.ndarray, u: np.ndarray, m: np.ndarray, sigma: np.ndarray, 
 
 
 def _refine(s: np.ndarray, u, m, sigma, loss, k, iterations: int = 50) -> tuple[np.ndarray, float]:
-    """Damped robust Gauss-Newton (Levenberg) on the source from ``s``; returns (s, chi2)."""
+    """Damped robust Gauss-Newton (Levenberg, Marquardt scaling) on the source from ``s``;
+    returns (s, chi2). Stops when a step changes chi^2 by less than 1e-10 relative."""
+    s = np.asarray(s, dtype=float).copy()
     chi = float(source_chi2(s, u, m, sigma, loss, k))
     lam = 1e-6
     for _ in range(iterations):
-        d = s - u
-        rho2 = np.maximum(np.sum(d * d, axis=1), 1e-300)
-        z = _wrap(np.arctan2(d[:, 1], d[:, 0]) - m) / sigma
+        dx, dy = s[0] - u[:, 0], s[1] - u[:, 1]
+        rho2 = np.maximum(dx * dx + dy * dy, 1e-300)
+        z = _wrap(np.arctan2(dy, dx) - m) / sigma
         w = robust_weight(z, loss, k)
-        jac = np.stack([-d[:, 1], d[:, 0]], axis=1) / rho2[:, None] / sigma[:, None]
-        h = (jac * w[:, None]).T @ jac
-        g = (jac * w[:, None]).T @ z
-        improved = False
+        jx, jy = -dy / rho2 / sigma, dx / rho2 / sigma
+        h00, h01, h11 = float(np.sum(w * jx * jx)), float(np.sum(w * jx * jy)), float(np.sum(w * jy * jy))
+        g0, g1 = float(np.sum(w * jx * z)), float(np.sum(w * jy * z))
+        improved = converged = False
         for _ in range(12):
-            try:
-                step = -np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-300), g)
-            except np.linalg.LinAlgError:
+            a00, a11 = h00 * (1.0 + lam) + 1e-300, h11 * (1.0 + lam) + 1e-300
+            det = a00 * a11 - h01 * h01
+            if not det > 0:
                 lam *= 10.0
                 continue
+            step = np.array([-(a11 * g0 - h01 * g1) / det, -(a00 * g1 - h01 * g0) / det])
             trial = s + step
             c = float(source_chi2(trial, u, m, sigma, loss, k))
             if np.isfinite(c) and c <= chi:
-                converged = chi - c <= 1e-10 * max(chi, 1.0) or np.hypot(*step) <= 1e-12 * (1.0 + np.hypot(*s))
+                converged = chi - c <= 1e-10 * max(chi, 1.0)
                 s, chi, lam = trial, c, max(lam / 10.0, 1e-12)
                 improved = True
                 break

@@ -773,7 +773,8 @@ class GraphEstimator(_EstimatorBase):
         sig = np.sqrt(rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, self.config.odometry_heading_std**2, 0.0))
         c = self.config
         try:
-            sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=(x,) if x is not None else ())
+            starts = tuple(p for p in (x, self._entry_try[1] if self._entry_try else None) if p is not None)
+            sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=starts, refine=2)
         except ObservabilityError as exc:
             self._entry_try = (n, x, cov, str(exc))
             return x, cov, str(exc), ()
