@@ -18,7 +18,12 @@ at each step after entry: the extremes over steps with at least half of the runs
 ``nees_last``; ``rmse_over_crlb`` (RMSE at the last step over sqrt(tr) of the mean bound:
 the graph's marginal linearised at the true poses and source, which carries the odometry
 uncertainty); ``rmse_over_crlb_known`` (same against the known-positions bound);
-``outliers`` (mean gated bearings per run), ``ms`` (median update cost).
+``outliers`` (mean gated bearings per run), ``ms`` (median update cost); ``batch_nees_last``
+(the batch optimum's own mean NEES at the last step: the floor of what a Gaussian
+covariance can do on those data).
+
+``--steps N`` truncates every case at step N (the batch then gives the floor at that
+checkpoint).
 
 Distances: ``distance`` scales the paper's source range (100 step lengths); a far case
 keeps its angular sweep by scaling the step by sqrt(distance) and the number of steps by
@@ -33,7 +38,7 @@ import math
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -167,6 +172,8 @@ def simulate(case: Case, seed: int, config: EstimatorConfig | None = None, path:
             out["batch_err"] = float(np.hypot(*(b.source - src)))
             out["batch_sigma"] = float(math.sqrt(np.linalg.eigvalsh(b.source_cov)[-1]))
             out["batch_chi2"], out["batch_dof"] = b.chi2, b.dof
+            eb = b.source - src
+            out["batch_nees"] = float(eb @ np.linalg.solve(b.source_cov, eb))
         except RobustlocError:
             out["batch_err"] = out["batch_sigma"] = math.nan
     return out
@@ -204,6 +211,7 @@ def summarise(case: Case, runs: list[dict]) -> dict:
     out["ratio"] = out["median_err"] / out["batch_median_err"]
     bc = [r.get("batch_chi2", math.nan) / r.get("batch_dof", 1) for r in runs]
     out["batch_chi2_per_dof"] = float(np.nanmean(bc))
+    out["batch_nees_last"] = float(np.nanmean([r.get("batch_nees", math.nan) for r in runs]))
     return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}
 
 
@@ -234,12 +242,13 @@ def main(argv=None) -> None:
     ap.add_argument("--config", default="", help="EstimatorConfig overrides, k=v,...")
     ap.add_argument("--path", default="circle", choices=("circle", "identification"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=0, help="truncate every case at this step (0: the case's own)")
     args = ap.parse_args(argv)
     names = [n for n in args.cases.split(",") if n] or list(CASES)
     cfg = parse_config(args.config)
     with ProcessPoolExecutor(args.workers) as pool:
         for name in names:
-            case = CASES[name]
+            case = CASES[name] if not args.steps else replace(CASES[name], steps=args.steps)
             t0 = time.perf_counter()
             runs = list(pool.map(_job, [(case, args.seed * 100_000 + i, cfg, args.path) for i in range(args.runs)]))
             line = summarise(case, runs)

@@ -19,10 +19,16 @@ Both are fed the same way::
     snap = est.update()                     # -> EstimateSnapshot
 
 Observability: the source variable enters the graph only once the bearings constrain it
-(at least two bearings from distinct positions, enough angular spread, and a pseudo-linear
-estimate whose relative range uncertainty is below ``entry_rel_range_std``). Until then
-the snapshot carries the pseudo-linear estimate, ``observable=False`` and the reason.
-The source is initialised in closed form (pseudo-linear least squares). A GTSAM
+(bearings from distinct positions with enough angular spread, then the source-only
+maximum likelihood from range hypotheses, :func:`robustloc.graphs.batch.solve_source`,
+whose range is bounded: its std/range below ``entry_rel_range_std`` and its range profile
+rising by ``ENTRY_CHI2`` at (1 +- 2 entry_rel_range_std) times that range). The source
+is initialised there, not at the pseudo-linear estimate (biased short for a far source).
+Until then the snapshot carries that estimate, ``observable=False`` and the reason.
+Bearings carry a robust loss (``EstimatorConfig.robust_loss``); a gate on the predicted
+residual keeps outliers out of the graph (``GraphEstimator.outliers``) while they stay in
+``bearings``; a periodic re-solve rebuilds the smoother if its solution is stuck away
+from the optimum. A GTSAM
 indeterminant-system error is caught, the graph is rolled back to its last good state,
 and the snapshot reports which variable was unconstrained; nothing is raised for a valid
 measurement sequence. Invalid input raises :class:`robustloc.errors.InputError` and
@@ -47,7 +53,7 @@ from robustloc.graphs.archive import GROWTH, BearingArchive, RandomWalk, Rows, f
 from robustloc.graphs.batch import range_profile, solve_source, source_chi2
 from robustloc.graphs.keys import SOURCE_KEY, describe_key, pose_key  # noqa: F401 (public here too)
 from robustloc.graphs.factors import (ROBUST_LOSSES, azimuth_factor, bearing_noise, body_bearing_factor,
-                                      odometry_factor, robust_weight)
+                                      odometry_factor)
 from robustloc.graphs.models import MotionNoise, azimuth_gradient, check_angle, check_point, wrap_angle
 
 log = logging.getLogger(__name__)
@@ -75,8 +81,9 @@ class EstimatorConfig:
     heading_std: std of the heading measured after each step, rad (default: motion's).
     start_position_std / start_heading_std: prior on each vehicle's first pose (m, rad).
     lag: fixed-lag window, in updates; poses older than this are marginalised.
-    entry_rel_range_std: the source enters the graph when the pseudo-linear estimate's
-        largest std / range is below this.
+    entry_rel_range_std: the source enters the graph when the source-only maximum
+        likelihood's largest std / range is below this and its range profile rises by
+        ENTRY_CHI2 at (1 +- 2 x this) times its range.
     min_spread: minimum angular spread of the bearing lines before entry, rad.
     relinearize_threshold: iSAM2 relinearisation threshold.
     source_prior_scale: when the source enters, a diffuse Gaussian prior centred on the
