@@ -20,9 +20,10 @@ SQRT3 = math.sqrt(3.0)
 
 
 def wrap_angle(angle):
-    """Wrap to (-pi, pi]; works on floats and arrays."""
+    """Wrap to (-pi, pi]; floats and arrays. An angle already inside is returned
+    unchanged, bit for bit (the subtraction from pi would cost it an ulp)."""
     a = np.asarray(angle, dtype=float)
-    w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    w = np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
     return float(w) if w.ndim == 0 else w
 
 
@@ -110,6 +111,15 @@ class MotionNoise:
     def heading_std(self) -> float:
         return uniform_std(self.heading_bound)
 
+    def step_covariance_terms(self, cos_a, sin_a, step_length):
+        """Entries (q11, q12, q22) of :meth:`step_covariance` from cos/sin of the heading
+        (arrays broadcast): ``var_r c^2 + var_t s^2``, ``(var_r - var_t) c s``,
+        ``var_r s^2 + var_t c^2`` with ``var_r = (r sigma_rel)^2``, ``var_t = (r sigma_a)^2``."""
+        var_r = (step_length * self.step_rel_std) ** 2
+        var_t = (step_length * self.heading_std) ** 2   # transverse: r^2 sigma_a^2
+        cc, ss, cs = cos_a * cos_a, sin_a * sin_a, cos_a * sin_a
+        return var_r * cc + var_t * ss, (var_r - var_t) * cs, var_r * ss + var_t * cc
+
     def step_covariance(self, heading, step_length):
         """World-frame covariance ``Q`` of one displacement ``r (cos a, sin a)``.
 
@@ -118,13 +128,11 @@ class MotionNoise:
         """
         a = np.asarray(heading, dtype=float)
         r = np.asarray(step_length, dtype=float) * np.ones_like(a)
-        c, s = np.cos(a), np.sin(a)
-        var_r = (r * self.step_rel_std) ** 2
-        var_t = (r * self.heading_std) ** 2  # transverse: r^2 sigma_a^2
+        q11, q12, q22 = self.step_covariance_terms(np.cos(a), np.sin(a), r)
         q = np.empty(a.shape + (2, 2))
-        q[..., 0, 0] = var_r * c * c + var_t * s * s
-        q[..., 1, 1] = var_r * s * s + var_t * c * c
-        q[..., 0, 1] = q[..., 1, 0] = (var_r - var_t) * c * s
+        q[..., 0, 0] = q11
+        q[..., 1, 1] = q22
+        q[..., 0, 1] = q[..., 1, 0] = q12
         return q
 
     def sample(self, rng: np.random.Generator, heading: float, step_length: float) -> tuple[float, float]:
@@ -132,6 +140,65 @@ class MotionNoise:
         r = step_length * (1.0 + rng.uniform(-self.step_rel_bound, self.step_rel_bound))
         a = heading + rng.uniform(-self.heading_bound, self.heading_bound)
         return float(r), float(a)
+
+
+BEARING_NOISE_KINDS = ("uniform", "gaussian", "student-t")
+
+
+@dataclass(frozen=True)
+class BearingNoise:
+    """Error model of one bearing reading, rad (the sensor's half of the mission model).
+
+    ``kind``: "uniform" (the paper's bounded error, bound = std sqrt(3)), "gaussian", or
+    "student-t" with ``dof`` > 2 degrees of freedom scaled to the same ``std``
+    (scale = std sqrt((dof - 2) / dof)); ``outlier_rate``: fraction of readings replaced
+    by an error uniform on the circle (a gross outlier: reflection, wrong target).
+
+    :meth:`sample` makes the same number of draws for every reading of one model (one,
+    plus two when ``outlier_rate`` > 0), so a seeded stream stays aligned whatever
+    the values drawn.
+    """
+
+    kind: str = "uniform"
+    std: float = uniform_std(math.radians(10.0))
+    dof: float = 3.0
+    outlier_rate: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in BEARING_NOISE_KINDS:
+            raise InputError(f"bearing noise kind must be one of {', '.join(BEARING_NOISE_KINDS)}, got {self.kind!r}")
+        for name, lo, hi in (("std", 0.0, math.pi), ("outlier_rate", 0.0, 1.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v < hi):
+                raise InputError(f"BearingNoise.{name} must be a number in [{lo}, {hi}), got {v!r}")
+        if isinstance(self.dof, bool) or not isinstance(self.dof, (int, float)) or not (
+                math.isfinite(self.dof) and self.dof > 2.0):
+            raise InputError(f"BearingNoise.dof must be a finite number > 2 (finite variance), got {self.dof!r}")
+
+    @classmethod
+    def uniform(cls, bound: float) -> "BearingNoise":
+        """The paper's error: uniform on [-bound, +bound] rad."""
+        return cls("uniform", uniform_std(bound))
+
+    @property
+    def bound(self) -> float:
+        """Half-width of the uniform error, rad (std sqrt(3); the other kinds: the same)."""
+        return self.std * SQRT3
+
+    def sample(self, rng: np.random.Generator) -> float:
+        """One error draw, rad (not wrapped)."""
+        if self.kind == "uniform":
+            b = self.bound
+            e = float(rng.uniform(-b, b))
+        elif self.kind == "gaussian":
+            e = float(rng.normal(0.0, self.std))
+        else:
+            e = float(self.std * math.sqrt((self.dof - 2.0) / self.dof) * rng.standard_t(self.dof))
+        if self.outlier_rate > 0.0:
+            coin, wrong = float(rng.random()), float(rng.uniform(-math.pi, math.pi))
+            if coin < self.outlier_rate:
+                return wrong
+        return e
 
 
 def check_point(value, name: str) -> np.ndarray:

@@ -14,8 +14,9 @@ Every key has a default; the README lists them all. A TOML file (read with
 Unknown keys are warned about (and listed in :attr:`ServiceConfig.warnings`), wrong
 types and out-of-range values raise :class:`robustloc.errors.ConfigError` with one
 clear line. Three keys can change at run time through the ``service/config``
-queryable: ``criterion``, ``candidates``, ``step`` (plus ``refine``, ``guard``,
-``max_steps``, ``covariance_budget``), see :data:`RUNTIME_KEYS`.
+queryable: ``criterion`` (a decision rule name of :mod:`robustloc.graphs.policy`, which
+fixes the horizon), ``candidates``, ``step`` (plus ``refine``, ``guard``, ``max_steps``,
+``covariance_budget``), see :data:`RUNTIME_KEYS`.
 """
 
 from __future__ import annotations
@@ -28,11 +29,21 @@ from pathlib import Path
 from typing import Any
 
 from robustloc.errors import ConfigError, InputError
+from robustloc.graphs.mission import MissionModel
+from robustloc.graphs.policy import canonical_rule_name
+from robustloc.scenario_files import load_mission
 
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("graph", "implicit")
-RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "horizon", "max_steps", "covariance_budget")
+#: the service's default MAVLink system id: distinct from the 255 of MAVProxy, QGroundControl
+#: and Mission Planner (a ground station alongside must stay distinguishable) and from the
+#: low ids vehicles take; an autopilot's SYSID_MYGCS names it when the service's heartbeat,
+#: not a human's ground station, is to feed the vehicle's GCS failsafe
+SERVICE_SYSTEM_ID = 245
+#: what the service commands the vehicles it controls when a mission ends
+ON_COMPLETE = ("hold", "disarm", "rtl", "none")
+RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file")
 # what the graph is built with: journaled at start, so a replay rebuilds the same graph
 ESTIMATOR_KEYS = ("estimator", "lag", "scenario")
@@ -45,11 +56,10 @@ class ServiceConfig:
     prefix: str = "robustloc"               # Zenoh key prefix
     vehicles: tuple[int, ...] = (1,)        # MAVLink system ids of the vehicles to drive
     scenario: str = "paper-2016"            # noise model and step defaults (never the truth)
-    criterion: str = "posterior-d"          # <family>-<name>, see graphs.criteria
+    criterion: str = "posterior-d"          # decision rule name, see graphs.policy (e.g. lookahead-d)
     candidates: int = 360                   # candidate headings per plan
     refine: bool = True                     # local refinement around the best candidate
-    guard: bool = True                      # TrapGuard on uncertainty/posterior criteria
-    horizon: int = 1                        # posterior criteria: steps scored ahead (20 = look-ahead)
+    guard: bool = True                      # TrapGuard on uncertainty/posterior/lookahead rules
     step: float = 0.0                       # m per step; 0 = the scenario's step
     estimator: str = "graph"                # "graph" (iSAM2) or "implicit" (pseudo-linear)
     lag: int = 5                            # fixed-lag window of the graph, updates (graphs default: 10)
@@ -64,9 +74,11 @@ class ServiceConfig:
     reorder_window: float = 1.0             # s: older bearings within it are inserted in order
     sigma_floor: float = -1.0               # rad: least bearing std used; -1 = the scenario's; 0 = trust the sensor
     journal: str = "robustloc-journal.db"   # SQLite journal (WAL, synchronous=FULL)
-    system_id: int = 255                    # our MAVLink system id (ArduPilot SYSID_MYGCS default)
-    component_id: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
+    system_id: int = SERVICE_SYSTEM_ID      # our MAVLink system id: not a ground station's 255
+    component_id: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER (a companion computer)
     autostart: bool = True                  # start the mission as soon as a vehicle is ready
+    on_complete: str = "hold"               # at the mission's end (and on shutdown): hold | disarm | rtl | none
+    auto_resume_after_own_failsafe: bool = False   # re-take a vehicle that failsafed while its link was lost
     signing_key: str = ""                   # path to a 32-byte MAVLink 2 key file (0600); "" = off
     zenoh_mode: str = "peer"
     zenoh_listen: tuple[str, ...] = ()
@@ -78,9 +90,10 @@ class ServiceConfig:
         _validate(self)
 
     # -- derived -------------------------------------------------------------------------
-    def scenario_obj(self):
-        from robustloc.sim.scenarios import load_scenario  # scenario presets live in sim/
-        return load_scenario(self.scenario)
+    def mission(self) -> MissionModel:
+        """The mission model named by ``scenario``: a preset or a scenario TOML file, whose
+        truth keys (source, start, ...) are never read."""
+        return load_mission(self.scenario)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -137,8 +150,6 @@ def _coerce(name: str, value: Any) -> Any:
 
 
 def _validate(c: ServiceConfig) -> None:
-    from robustloc.graphs.criteria import parse_criterion
-
     for f in fields(c):
         if f.name != "warnings":
             _coerce(f.name, getattr(c, f.name))
@@ -150,12 +161,15 @@ def _validate(c: ServiceConfig) -> None:
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 254:
             raise ConfigError(f"vehicle ids must be integers in 1..254, got {v!r}")
     try:
-        parse_criterion(c.criterion)
+        key = canonical_rule_name(c.criterion)
     except InputError as exc:
         raise ConfigError(f"criterion: {exc}") from exc
+    object.__setattr__(c, "criterion", key)
+    if c.on_complete not in ON_COMPLETE:
+        raise ConfigError(f"on_complete must be one of {', '.join(ON_COMPLETE)}, got {c.on_complete!r}")
     if c.estimator not in ESTIMATORS:
         raise ConfigError(f"estimator must be one of {ESTIMATORS}, got {c.estimator!r}")
-    positive_int = {"candidates": (8, 100_000), "lag": (2, 100_000), "horizon": (1, 1000)}
+    positive_int = {"candidates": (8, 100_000), "lag": (2, 100_000)}
     for name, (lo, hi) in positive_int.items():
         v = getattr(c, name)
         if not lo <= v <= hi:
@@ -179,6 +193,9 @@ def _validate(c: ServiceConfig) -> None:
             raise ConfigError(f"{name} must be in 1..255, got {getattr(c, name)}")
     if c.system_id in c.vehicles:
         raise ConfigError(f"system_id {c.system_id} clashes with a vehicle id")
+    if c.system_id == 255:
+        log.warning("system_id 255 is every common ground station's default: a ground station alongside "
+                    "cannot be told apart from the service")
     if c.zenoh_mode not in ("peer", "client", "router"):
         raise ConfigError(f"zenoh mode must be peer, client or router, got {c.zenoh_mode!r}")
     if not c.journal:

@@ -100,7 +100,7 @@ class Service:
         self._own_session = session is None
         if config.signing_key:
             load_key(config.signing_key)  # refuse a bad key file (mode, size) before the journal is written
-        self.journal = Journal(config.journal)
+        self.journal = Journal(config.journal, exclusive=True)   # one writer: a second service fails here
         self.session = session
         self.links: dict[int, MavlinkLink] = {}
         self.publishers: dict[str, Any] = {}
@@ -293,6 +293,8 @@ class Service:
                 # inputs first: the snapshot waits for a quiet moment (at most SNAPSHOT_AGE s)
                 if self._queue.empty() or time.monotonic() - self._refreshed > SNAPSHOT_AGE:
                     self._refresh_snapshots()
+            core.shutdown()   # stopping: leave no vehicle driving with nobody watching
+            self._refresh_snapshots()
         except BaseException as exc:  # noqa: BLE001 - reported, then the heartbeat stops
             self.error = exc
             log.exception("service worker died: %s", exc)

@@ -3,11 +3,12 @@
 SQLite in WAL mode with ``synchronous=FULL``: an ``append`` returns only once the row
 is durable, and the service appends *before* it acts on the event, so a crash at any
 point loses nothing that was accepted. On start the service replays the journal to
-rebuild the graph (:func:`robustloc.service.core.replay_events`).
+rebuild the graph (:func:`robustloc.service.recovery.replay_events`).
 
 Table ``events(seq INTEGER PRIMARY KEY, kind TEXT, vehicle INTEGER, payload TEXT (JSON),
 wall REAL)``; kinds: ``config``, ``vehicle``, ``odometry``, ``bearing``, ``update`` (the estimator
-ran one update over the events since the previous one), ``plan``, ``mission``.
+ran one update over the events since the previous one), ``plan``, ``mission``, ``control`` (a
+vehicle paused by its operator, or resumed).
 Bursts are group-committed (:meth:`Journal.append_many`: one transaction, one fsync).
 
 The database is written by the journal's own writer *process*
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import collections
 import ctypes
+import fcntl
 import json
 import math
 import os
@@ -45,7 +47,7 @@ from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHE
 __all__ = ["KINDS", "SCHEMA", "INSERT", "ONE_STATEMENT", "Journal", "JournalError", "JournalEvent", "Durable",
            "open_existing"]
 
-KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission")
+KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission", "control")
 WRITER = Path(__file__).with_name("journal_writer.py")
 OPEN_TIMEOUT = 30.0     # s for the writer process to start and open the database
 CLOSE_TIMEOUT = 30.0    # s for it to checkpoint and exit
@@ -119,12 +121,15 @@ class Journal:
     ``steer=False`` leaves the writer wherever the OS puts it (for comparisons).
     """
 
-    def __init__(self, path: str | Path, *, steer: bool = True) -> None:
+    def __init__(self, path: str | Path, *, steer: bool = True, exclusive: bool = False) -> None:
         self.path = Path(path)
         if self.path.is_dir():
             raise ConfigError(f"journal path {self.path} is a directory")
         if not self.path.parent.exists():
             raise ConfigError(f"journal directory {self.path.parent} does not exist")
+        self._lock_fd: int | None = None
+        if exclusive:
+            self._lock_fd = _lock_single_writer(self.path)
         self._send_lock = threading.Lock()     # request bytes and the pending queue, in one order
         self._recv_lock = threading.Lock()     # one reader of replies at a time
         self._defer_lock = threading.Lock()
@@ -338,6 +343,9 @@ class Journal:
                 pass
             self._fail(f"journal {self.path} is closed")
         self._stop_process()
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)   # releases the single-writer lock
+            self._lock_fd = None
 
     @property
     def writer_pid(self) -> int:
@@ -361,6 +369,28 @@ class Journal:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _lock_single_writer(path: Path) -> int:
+    """Take the journal's single-writer lock: ``flock`` on the sidecar ``<journal>.lock``,
+    held for the life of this process (the kernel drops it when the process dies, SIGKILL
+    included), so a second service on the same journal fails before it writes anything.
+    The lock file names the holder's pid. Returns the lock's file descriptor."""
+    lock = Path(str(path) + ".lock")
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    except OSError as exc:
+        raise ConfigError(f"cannot open the journal's lock file {lock}: {exc.strerror}") from exc
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise JournalError(f"journal {path} is in use by another service (pid {holder}): one writer at a time") \
+            from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
 
 
 def open_existing(path: str | Path) -> Journal:

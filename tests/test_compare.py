@@ -11,8 +11,9 @@ import pytest
 
 from robustloc.cli import main as cli_main
 from robustloc.errors import ConfigError
-from robustloc.sim.compare import bootstrap_ci, checkpoints, compare
+from robustloc.sim.compare import compare
 from robustloc.sim.compare_run import COLUMNS, RunSpec, crlb_of_path, crlb_sqrt_trace, simulate_run
+from robustloc.sim.report import bootstrap_ci, checkpoints
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
@@ -142,7 +143,7 @@ def test_unknown_strategy_is_one_line_error_exit_1(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 1
     assert len(err.strip().splitlines()) == 1
-    assert "unknown strategy" in err and "bogus" in err
+    assert "unknown rule" in err and "bogus" in err
     assert not out.exists()
 
 

@@ -18,7 +18,6 @@ import json
 import os
 import random
 import signal
-import sqlite3
 import subprocess
 import sys
 import threading
@@ -27,30 +26,19 @@ from pathlib import Path
 
 import numpy as np
 
-from conftest import free_port, wait_until, zenoh_config
+from conftest import free_port, journal_mission_state, wait_until, zenoh_config
 from robustloc.bridges import keys
 from robustloc.service.config import ServiceConfig
-from robustloc.service.core import replay_events
+from robustloc.service.recovery import replay_events
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 import zenoh
 
 PAPER = load_scenario("paper-2016")
 STEPS = 14
 SEED = 11
-
-
-def _mission_state(journal: Path) -> str | None:
-    if not journal.exists():
-        return None
-    try:
-        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
-            row = db.execute("SELECT payload FROM events WHERE kind='mission' ORDER BY seq DESC LIMIT 1").fetchone()
-    except sqlite3.Error:
-        return None
-    return json.loads(row[0])["state"] if row else None
 
 
 class Run:
@@ -86,7 +74,7 @@ class Run:
             self.kills += 1
 
     def wait_completed(self, timeout: float) -> bool:
-        return bool(wait_until(lambda: _mission_state(self.journal) == "completed", timeout, interval=0.05))
+        return bool(wait_until(lambda: journal_mission_state(self.journal) == "completed", timeout, interval=0.05))
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -118,7 +106,7 @@ def test_sigkill_at_random_steps_resumes_and_matches_uninterrupted_run(tmp_path)
     finally:
         ref.stop()
     _ref_events, ref_bearings, ref_final = ref.result()
-    assert len(ref_bearings) == STEPS and sum(b[2] for b in ref_bearings) == STEPS
+    assert len(ref_bearings) == STEPS + 1 and sum(b[2] for b in ref_bearings) == STEPS   # + the arming look
 
     # the crashed run: the same seed, SIGKILL at >= 5 seeded points
     rng = random.Random(2024)
@@ -132,6 +120,10 @@ def test_sigkill_at_random_steps_resumes_and_matches_uninterrupted_run(tmp_path)
 
     def fire(step: int, mode: str) -> None:
         with lock:
+            if mode == "after-plan":
+                # the first plan seen at or after its step (a plan recomputed by a restart may
+                # be journaled before this process's subscriber sees the new service)
+                step = min((s for s, m in plan.items() if m == mode and s <= step), default=-1)
             if plan.get(step) != mode:
                 return
             del plan[step]
@@ -141,15 +133,16 @@ def test_sigkill_at_random_steps_resumes_and_matches_uninterrupted_run(tmp_path)
         fired.append((step, mode))
         restart.set()
 
+    # kill points count the rover's arrivals: its bearing 0 is the arming look
     def on_bearing_sink(reading) -> None:   # SITL thread, before the bearing is put on Zenoh
-        k = len(run.bearings_published)     # this reading is not appended yet (sink order)
+        k = len(run.bearings_published) - 1  # this reading is not appended yet (sink order)
         fire(k, "before-bearing")
         fire(k, "delay")
 
     run.sitl.rover.bearing_sinks.insert(0, on_bearing_sink)
     subs = [
         run.session.declare_subscriber(keys.bearing("robustloc", 1),
-                                       lambda s: fire(len(run.bearings_published) - 1, "after-bearing")),
+                                       lambda s: fire(len(run.bearings_published) - 2, "after-bearing")),
         run.session.declare_subscriber(keys.plan("robustloc"),
                                        lambda s: fire(json.loads(s.payload.to_bytes())["step"], "after-plan")),
     ]
@@ -181,7 +174,7 @@ def test_sigkill_at_random_steps_resumes_and_matches_uninterrupted_run(tmp_path)
     strip = lambda rs: [(r["event"], r["x"], r["y"], r["time"]) for r in rs]  # noqa: E731
     assert strip(run.truth) == strip(ref.truth)
     # the same estimate to 1e-9
-    assert final.bearings == ref_final.bearings == STEPS
+    assert final.bearings == ref_final.bearings == STEPS + 1   # + the arming look
     np.testing.assert_allclose(final.source, ref_final.source, rtol=0, atol=1e-9)
     np.testing.assert_allclose(final.source_cov, ref_final.source_cov, rtol=0, atol=1e-9)
     restarts = sum(1 for e in events if e.kind == "config" and e.payload.get("reason") == "restart")

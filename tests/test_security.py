@@ -34,8 +34,9 @@ from robustloc.bridges.signing import SigningConfig, generate_key_file, load_key
 from robustloc.errors import SecurityError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
+from robustloc.sim.ardupilot import GUIDED, POSITION_ONLY_MASK
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.vehicle import GUIDED, POSITION_ONLY_MASK, SitlConfig, SitlVehicle
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 PAPER = load_scenario("paper-2016")
 ROGUE_SYSID, ROGUE_COMPID = 250, 190
@@ -126,7 +127,9 @@ def test_signed_mission_rejects_unsigned_wrong_key_and_replayed_commands(tmp_pat
     wire = Wire(pair.a)
     sim = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=3, lockstep=True), session=pair.a,
                       signing=SigningConfig(key_file, timestamp_file=str(tmp_path / "sitl.ts")))
-    config = ServiceConfig(vehicles=(1,), max_steps=5, journal=str(tmp_path / "journal.db"), signing_key=key_file)
+    # on_complete "none": the rover stays GUIDED and armed after the mission, for the replays below
+    config = ServiceConfig(vehicles=(1,), max_steps=5, journal=str(tmp_path / "journal.db"), signing_key=key_file,
+                           on_complete="none")
     links: list[MavlinkLink] = []
     try:
         assert wait_until(lambda: len(list(pair.a.info.peers_zid())) == 2, 10), "rogue did not connect"
