@@ -45,7 +45,7 @@ import numpy as np
 from robustloc.errors import RobustlocError
 from robustloc.graphs.batch import batch_optimum, marginal_at
 from robustloc.graphs.estimator import EstimatorConfig, GraphEstimator
-from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, uniform_std, wrap_angle
+from robustloc.graphs.models import BearingNoise, MotionNoise, azimuth, azimuth_gradient, uniform_std, wrap_angle
 
 PAPER_BOUND = math.radians(10.0)
 
@@ -78,6 +78,10 @@ class Case:
         return uniform_std(PAPER_BOUND) * self.noise_scale
 
     @property
+    def bearing_noise(self) -> BearingNoise:
+        return BearingNoise(self.noise, self.sigma, self.dof, self.outlier_rate)
+
+    @property
     def motion(self) -> MotionNoise:
         return MotionNoise(0.01 * self.odometry_scale, math.radians(0.1) * self.odometry_scale)
 
@@ -104,17 +108,8 @@ CASES = {c.name: c for c in [
 
 
 def bearing_error(case: Case, rng: np.random.Generator) -> float:
-    """One bearing error, rad: the case's noise of std sigma, or (outlier_rate) uniform on the circle."""
-    if case.outlier_rate > 0 and rng.random() < case.outlier_rate:
-        return float(rng.uniform(-math.pi, math.pi))
-    if case.noise == "uniform":
-        b = case.sigma * math.sqrt(3.0)
-        return float(rng.uniform(-b, b))
-    if case.noise == "gaussian":
-        return float(rng.normal(0.0, case.sigma))
-    if case.noise == "student-t":
-        return float(rng.standard_t(case.dof) * case.sigma * math.sqrt((case.dof - 2.0) / case.dof))
-    raise ValueError(case.noise)
+    """One bearing error, rad: the case's :class:`BearingNoise` (outliers uniform on the circle)."""
+    return case.bearing_noise.sample(rng)
 
 
 def simulate(case: Case, seed: int, config: EstimatorConfig | None = None, path: str = "circle",

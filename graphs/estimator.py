@@ -24,7 +24,8 @@ maximum likelihood from range hypotheses, :func:`robustloc.graphs.batch.solve_so
 whose range is bounded: its std/range below ``entry_rel_range_std`` and its range profile
 rising by ``ENTRY_CHI2`` at (1 +- 2 entry_rel_range_std) times that range). The source
 is initialised there, not at the pseudo-linear estimate (biased short for a far source).
-Until then the snapshot carries that estimate, ``observable=False`` and the reason.
+Until then the snapshot carries the pseudo-linear estimate, ``observable=False`` and the
+entry test's reason.
 Bearings carry a robust loss (``EstimatorConfig.robust_loss``); a gate on the predicted
 residual keeps outliers out of the graph (``GraphEstimator.outliers``) while they stay in
 ``bearings``; a periodic re-solve rebuilds the smoother if its solution is stuck away
@@ -1111,10 +1112,7 @@ class GraphEstimator(_EstimatorBase):
         if self._entered and self._source is not None:
             return EstimateSnapshot(self.step, self._source.copy(), self._source_cov.copy(), poses, True, "",
                                     len(self.bearings), ms, failure)
-        if self._entry_try is not None and self._entry_try[0] == len(self.bearings) and not failure:
-            _n, x, cov, why = self._entry_try
-        else:
-            x, cov, why = self.observability()
+        x, cov, why = self.observability()   # before entry: the pseudo-linear estimate, as planned on
         return EstimateSnapshot(self.step, x, cov, poses, False, reason or why, len(self.bearings), ms, failure)
 
     # -- queries -------------------------------------------------------------------------
