@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test stress bench venv clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=/path/to/python3.11)"; exit 1; }
@@ -20,6 +20,16 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q -x --durations=15
+
+# the fault tests under CPU load: HOGS busy processes beside them, RUNS times in a row
+HOGS ?= 2
+RUNS ?= 5
+FAULT_TESTS := tests/test_faults_kill.py tests/test_faults_link.py tests/test_faults_reboot.py
+stress: $(STAMP)
+	@pids=""; for i in $$(seq $(HOGS)); do (while :; do :; done) & pids="$$pids $$!"; done; \
+	trap 'kill $$pids 2>/dev/null' EXIT; \
+	for r in $$(seq $(RUNS)); do echo "stress run $$r/$(RUNS), $(HOGS) CPU hogs"; \
+	  $(PY) -m pytest -q -x -p no:cacheprovider $(FAULT_TESTS) || exit 1; done
 
 bench: $(STAMP)
 	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done
