@@ -169,9 +169,10 @@ def _validate(c: ServiceConfig) -> None:
     except InputError as exc:
         raise ConfigError(f"criterion: {exc}") from exc
     object.__setattr__(c, "criterion", key)
-    work = c.candidates * parse_rule(key).horizon
+    horizon = parse_rule(key).horizon
+    work = c.candidates * horizon
     if work > PLAN_BUDGET:
-        raise ConfigError(f"candidates {c.candidates} x horizon {parse_rule(key).horizon} of {key} = {work} exceeds "
+        raise ConfigError(f"candidates {c.candidates} x horizon {horizon} of {key} = {work} exceeds "
                           f"the planner's budget of {PLAN_BUDGET} scored bearings a plan (one plan <= 50 ms, <= 64 MB)")
     if c.on_complete not in ON_COMPLETE:
         raise ConfigError(f"on_complete must be one of {', '.join(ON_COMPLETE)}, got {c.on_complete!r}")

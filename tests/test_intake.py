@@ -43,12 +43,13 @@ def test_a_reused_bearing_key_with_another_value_is_a_conflict(tmp_path):
         core.handle_bearing_payload(1, _b(1.0, -0.9, 8), 10.0)       # another seq: a bearing of its own
         core.flush(10.0)
         assert journal.count("bearing") == n + 1
-        source = None if core.snapshot is None else core.snapshot.source
+        before = None if core.snapshot is None or core.snapshot.source is None else core.snapshot.source.copy()
         core.mission = Mission.COMPLETED
         core.handle_bearing_payload(1, _b(1.0, 2.0, 9), 10.0)        # after the mission: refused
         core.flush(10.0)
         assert journal.count("bearing") == n + 1 and "mission completed" in core.rejections[-1]["reason"]
-        assert (core.snapshot.source is None) == (source is None)
+        after = None if core.snapshot.source is None else core.snapshot.source
+        assert (before is None and after is None) or np.array_equal(before, after)   # the estimate did not move
     finally:
         journal.close()
 

@@ -111,7 +111,8 @@ def test_a_pause_from_the_api_stops_all_commanding(tmp_path):
             assert query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})["ok"]
             sent = _commands(svc)
             # the rover arrives at its last target and holds there; an operator's HOLD then stands
-            sitl.rover.set_mode(HOLD)
+            with sitl._lock:   # the rover's own thread drives it too
+                sitl.rover.set_mode(HOLD)
             assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 5)
             t0 = time.monotonic()
             while time.monotonic() - t0 < 3.0:

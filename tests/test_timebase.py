@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from conftest import open_zenoh_pair
-from robustloc.bridges.messages import Bearing
+from robustloc.bridges.messages import Bearing, MessageError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
@@ -63,8 +63,6 @@ def _bearing(t: float, clock: str = "boot") -> bytes:
 
 
 def test_a_unix_bearing_waits_for_system_time_then_maps_and_a_boot_bearing_in_unix_says_why(tmp_path):
-    from pymavlink.dialects.v20 import ardupilotmega as M
-
     from robustloc.service.core import ServiceCore
     from test_policy import Outputs, _mav, _wire
 
@@ -84,8 +82,7 @@ def test_a_unix_bearing_waits_for_system_time_then_maps_and_a_boot_bearing_in_un
         # a Unix time sent as boot time: refused, and the reason says what it looks like
         core.handle_bearing_payload(1, _bearing(unix + 3.0), 10.0)
         assert "clock" in core.rejections[-1]["reason"] and "Unix" in core.rejections[-1]["reason"]
-        with pytest.raises(Exception):
+        with pytest.raises(MessageError, match="clock"):
             Bearing(vehicle=1, time=1.0, azimuth=1.0, frame="world", sigma=0.1, clock="gps")
-        assert M.MAVLINK_MSG_ID_SYSTEM_TIME
     finally:
         journal.close()
