@@ -1,4 +1,4 @@
-"""Estimator update + marginal cost as the graph grows (issue 2 target: growth <= 1.5).
+"""Estimator update + marginal cost as the graph grows (target: growth <= 1.5 from 100 to 2000 steps).
 
     python benchmarks/estimator.py [--sizes 100,2000] [--timed 300] [--lag 10] [--pause 0.045]
 

@@ -19,10 +19,17 @@ Both are fed the same way::
     snap = est.update()                     # -> EstimateSnapshot
 
 Observability: the source variable enters the graph only once the bearings constrain it
-(at least two bearings from distinct positions, enough angular spread, and a pseudo-linear
-estimate whose relative range uncertainty is below ``entry_rel_range_std``). Until then
-the snapshot carries the pseudo-linear estimate, ``observable=False`` and the reason.
-The source is initialised in closed form (pseudo-linear least squares). A GTSAM
+(bearings from distinct positions with enough angular spread, then the source-only
+maximum likelihood from range hypotheses, :func:`robustloc.graphs.batch.solve_source`,
+whose range is bounded: its std/range below ``entry_rel_range_std`` and its range profile
+rising by ``ENTRY_CHI2`` at (1 +- 2 entry_rel_range_std) times that range). The source
+is initialised there, not at the pseudo-linear estimate (biased short for a far source).
+Until then the snapshot carries the pseudo-linear estimate, ``observable=False`` and the
+entry test's reason.
+Bearings carry a robust loss (``EstimatorConfig.robust_loss``); a gate on the predicted
+residual keeps outliers out of the graph (``GraphEstimator.outliers``) while they stay in
+``bearings``; a periodic re-solve rebuilds the smoother if its solution is stuck away
+from the optimum. A GTSAM
 indeterminant-system error is caught, the graph is rolled back to its last good state,
 and the snapshot reports which variable was unconstrained; nothing is raised for a valid
 measurement sequence. Invalid input raises :class:`robustloc.errors.InputError` and
@@ -31,6 +38,7 @@ changes nothing.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import re
@@ -42,38 +50,29 @@ import numpy as np
 
 from robustloc.errors import EstimationError, InputError, ObservabilityError
 from robustloc.graphs.criteria import angular_spread, pseudo_linear_estimate, uncertainty_covariance
-from robustloc.graphs.factors import azimuth_factor, body_bearing_factor, odometry_factor
-from robustloc.graphs.models import MotionNoise, check_angle, check_point, wrap_angle
+from robustloc.graphs.archive import GROWTH, BearingArchive, RandomWalk, Rows, floored_step_covariance
+from robustloc.graphs.batch import range_profile, solve_source, source_chi2
+from robustloc.graphs.keys import SOURCE_KEY, describe_key, pose_key  # noqa: F401 (public here too)
+from robustloc.graphs.factors import (ROBUST_LOSSES, azimuth_factor, bearing_noise, body_bearing_factor,
+                                      odometry_factor)
+from robustloc.graphs.models import MotionNoise, azimuth_gradient, check_angle, check_point, wrap_angle
 
 log = logging.getLogger(__name__)
 
-SOURCE_KEY = gtsam.symbol("s", 0)
-#: archived bearings enter as one-row unary source factors; every ARCHIVE_CHUNK of them are
-#: merged into the one 2-row linear archive factor (see GraphEstimator._linear_chunk)
-ARCHIVE_CHUNK = 16
 #: a pose keeps at most this many bearings as window factors; more (a goniometer
 #: streaming while the robot stands) go straight to the archive, with the pose fixed at
 #: its estimate, so the window's size does not grow with the bearing rate
 MAX_WINDOW_BEARINGS_PER_POSE = 4
-_VEHICLE_SHIFT = 32
-
-
-def pose_key(vehicle: int, index: int) -> int:
-    """GTSAM key of pose ``index`` of ``vehicle`` (symbol 'x', vehicle in the high bits)."""
-    return gtsam.symbol("x", (vehicle << _VEHICLE_SHIFT) | index)
-
-
-def describe_key(key: int) -> str:
-    """Human name of a key: ``source`` or ``pose v1#12``."""
-    if key == SOURCE_KEY:
-        return "source"
-    sym = gtsam.Symbol(key)
-    idx = sym.index()
-    if chr(sym.chr()) == "x":
-        return f"pose v{idx >> _VEHICLE_SHIFT}#{idx & ((1 << _VEHICLE_SHIFT) - 1)}"
-    return str(sym)
-
-
+#: the source enters when the range profile's chi^2 rises by this much at
+#: (1 +- entry_rel_range_std) times the maximum-likelihood range (about 2 sigma each side)
+ENTRY_CHI2 = 4.0
+#: if the gate refuses at least LOCKOUT_REFUSED of the last LOCKOUT_WINDOW bearings, the
+#: estimate is what is wrong: the estimator restarts from its records (re-entry, gate reset)
+LOCKOUT_WINDOW = 10
+#: fewest bearings (after the gate) the source enters with: at least 3 degrees of freedom
+#: left in its fit, so one early bearing cannot place it alone
+MIN_ENTRY_BEARINGS = 5
+LOCKOUT_REFUSED = 5
 @dataclass(frozen=True)
 class EstimatorConfig:
     """Noise model and policy of an estimator.
@@ -83,8 +82,9 @@ class EstimatorConfig:
     heading_std: std of the heading measured after each step, rad (default: motion's).
     start_position_std / start_heading_std: prior on each vehicle's first pose (m, rad).
     lag: fixed-lag window, in updates; poses older than this are marginalised.
-    entry_rel_range_std: the source enters the graph when the pseudo-linear estimate's
-        largest std / range is below this.
+    entry_rel_range_std: the source enters the graph when the source-only maximum
+        likelihood's largest std / range is below this and its range profile rises by
+        ENTRY_CHI2 at (1 +- 2 x this) times its range.
     min_spread: minimum angular spread of the bearing lines before entry, rad.
     relinearize_threshold: iSAM2 relinearisation threshold.
     source_prior_scale: when the source enters, a diffuse Gaussian prior centred on the
@@ -95,6 +95,16 @@ class EstimatorConfig:
     optimizer: iSAM2 step, "gauss-newton" (default: the entry check hands it a
         well-conditioned start) or "dogleg" (trust region; evaluates the nonlinear error of
         the whole window each update, several times slower in Python factors).
+    robust_loss: M-estimator on every bearing factor, "huber" (default), "cauchy" or
+        "none" (Gaussian); ``robust_k`` its threshold in sigmas of the bearing.
+    outlier_gate: a bearing whose predicted residual exceeds this many standard deviations
+        of its prediction (bearing noise plus the pose's and source's uncertainty) is an
+        outlier: counted in ``GraphEstimator.outliers``, kept in ``bearings``, never put in
+        the graph (0 disables the gate).
+    resolve_chi2: when the bearings have grown by ``resolve_growth`` (relative) since the
+        last check, the source is re-solved from range hypotheses with the poses held at
+        their estimates; if that lowers the bearings' chi^2 by more than this, the
+        smoother is rebuilt at the re-solved source (the incremental solution was stuck).
     """
 
     bearing_std: float = math.radians(10.0) / math.sqrt(3.0)
@@ -108,6 +118,11 @@ class EstimatorConfig:
     relinearize_threshold: float = 1e-3
     optimizer: str = "gauss-newton"
     source_prior_scale: float = 10.0
+    robust_loss: str = "huber"
+    robust_k: float = 3.0
+    outlier_gate: float = 5.0
+    resolve_chi2: float = 4.0
+    resolve_growth: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("bearing_std", "start_position_std", "start_heading_std", "entry_rel_range_std",
@@ -123,6 +138,16 @@ class EstimatorConfig:
             raise InputError(f"EstimatorConfig.source_prior_scale must be >= 0, got {self.source_prior_scale!r}")
         if self.optimizer not in ("gauss-newton", "dogleg"):
             raise InputError(f"EstimatorConfig.optimizer must be 'gauss-newton' or 'dogleg', got {self.optimizer!r}")
+        if self.robust_loss not in ROBUST_LOSSES:
+            raise InputError(f"EstimatorConfig.robust_loss must be one of {', '.join(ROBUST_LOSSES)}, "
+                             f"got {self.robust_loss!r}")
+        for name in ("robust_k", "resolve_chi2", "resolve_growth"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"EstimatorConfig.{name} must be a finite positive number, got {v!r}")
+        if not (isinstance(self.outlier_gate, (int, float)) and math.isfinite(self.outlier_gate)
+                and self.outlier_gate >= 0):
+            raise InputError(f"EstimatorConfig.outlier_gate must be >= 0 (0: off), got {self.outlier_gate!r}")
         if not (math.isfinite(self.min_spread) and 0 <= self.min_spread < math.pi):
             raise InputError(f"EstimatorConfig.min_spread must be in [0, pi), got {self.min_spread!r}")
 
@@ -161,9 +186,7 @@ class EstimateSnapshot:
     failure: str = ""
 
 
-#: growth of the append-only arrays when full (amortised O(1) appends; at most a quarter
-#: of the memory is slack, not the half to all of it that doubling leaves)
-GROWTH = 0.25
+_Rows = Rows
 
 
 def _no_baseline(n: int) -> str:
@@ -240,6 +263,7 @@ class BearingLog:
 
 class _VehicleTrack:
     def __init__(self, start: np.ndarray) -> None:
+        self.start = np.array(start, dtype=float)   # the pose given to add_vehicle
         self.poses = _Rows(start)       # latest estimate of each pose (x, y, theta)
         self.steps: list[tuple[np.ndarray, float]] = []  # (displacement, heading) per step
 
@@ -485,12 +509,13 @@ class GraphEstimator(_EstimatorBase):
     Window: poses younger than ``lag`` updates are variables of an
     ``IncrementalFixedLagSmoother``; the source is re-stamped every update so it never
     leaves. Before a pose leaves the window its bearing factors are *archived*: removed
-    from the window and folded into one vectorised unary factor on the source that keeps
-    the pose at its estimate and adds the pose's marginal uncertainty to the bearing noise
-    (``sigma_eff^2 = sigma^2 + g^T Sigma_u g``). The marginalised poses then carry only
-    odometry (linear in the translations), so marginalisation bakes in no stale
-    linearisation of the bearings, and every archived bearing stays exact and
-    relinearisable in the source. Per-update cost is flat in the number of poses.
+    from the window and kept as rows of the vehicle's :class:`BearingArchive`, one
+    Gaussian factor on (source, the vehicle's oldest window pose) rebuilt at the current
+    estimate every update; it keeps the correlation the random walk of the positions
+    creates between archived bearings and the window (see :mod:`robustloc.graphs.archive`).
+    The marginalised poses then carry only odometry (linear in the translations), so
+    marginalisation bakes in no stale linearisation of the bearings. Per-update cost: the
+    window's, plus O(K) vectorised numpy for the archive factor.
     """
 
     name = "graph"
@@ -506,15 +531,28 @@ class GraphEstimator(_EstimatorBase):
         self._entered = False
         self._pose_tick: dict[int, float] = {}            # keys in the window -> insertion tick
         self._window: dict[int, list[tuple[BearingRecord, int]]] = {}  # pose key -> (rec, factor index)
-        self._archive_new: list[tuple[np.ndarray, float, float]] = []   # (u, m, sigma) to add
-        self._singles: list[tuple[np.ndarray, float, float, int]] = []  # committed, with factor index
-        # merged archive: rows (u_x, u_y, m, sigma) and (s0 (2,), factor index) of its one linear factor
-        self._archive_rows: _Rows | None = None
-        self._chunk: tuple[np.ndarray, int] | None = None
+        self._walks: dict[int, RandomWalk] = {}           # vehicle -> dead reckoning, S_k
+        self._archives: dict[int, BearingArchive] = {}    # vehicle -> archived bearings
+        self._chunks: dict[int, int] = {}                 # vehicle -> factor index of its archive factor
         self._source: np.ndarray | None = None
         self._source_cov: np.ndarray | None = None
         self.last_failure = ""
         self.failures = 0
+        #: bearings the gate refused (kept in ``bearings``, never in the graph); their log indices
+        self.outliers = 0
+        self.outlier_indices: list[int] = []
+        self._outlier_set: set[int] = set()
+        self._gate_recent: collections.deque = collections.deque(maxlen=LOCKOUT_WINDOW)
+        #: restarts from the records because the gate refused most new bearings (the
+        #: estimate, not the data, was wrong)
+        self.restarts = 0
+        #: smoother rebuilds at a re-solved source (the incremental solution was stuck)
+        self.resolves = 0
+        self._entry_try: tuple | None = None      # (bearings, estimate, cov, reason) of the last entry test
+        self._entry_mark = 0                      # bearings at the last entry test
+        self._check_mark = 0                      # in-graph bearings at the last re-solve check
+        self._gate_covs: dict[int, tuple[int, np.ndarray]] = {}   # vehicle -> (pose index, joint cov)
+        self._source_prior: tuple[np.ndarray, float] | None = None
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
@@ -529,6 +567,8 @@ class GraphEstimator(_EstimatorBase):
         start = self.tracks[vehicle].poses[0]
         key = pose_key(vehicle, 0)
         c = self.config
+        self._walks[vehicle] = RandomWalk(start[:2], c.start_position_std)
+        self._archives[vehicle] = BearingArchive()
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.start_position_std, c.start_position_std,
                                                             c.start_heading_std]))
         self._pending.append((gtsam.PriorFactorPose2(key, gtsam.Pose2(*start), noise), ("prior",)))
@@ -537,25 +577,87 @@ class GraphEstimator(_EstimatorBase):
     def _on_odometry(self, vehicle: int, index: int, d: np.ndarray, heading: float) -> None:
         a, b = pose_key(vehicle, index - 1), pose_key(vehicle, index)
         f = odometry_factor(a, b, d, heading, self.config.motion, self.config.odometry_heading_std)
+        self._walks[vehicle].add_step(d, floored_step_covariance(self.config.motion, d))
         self._pending.append((f, ("odometry",)))
         self._values.insert(b, gtsam.Pose2(*self.tracks[vehicle].poses[index]))
 
     def _bearing_factor(self, rec: BearingRecord):
         key = pose_key(rec.vehicle, rec.pose_index)
+        noise = bearing_noise(rec.sigma, self.config.robust_loss, self.config.robust_k)
         if rec.frame == "world":
-            return azimuth_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma)
-        return body_bearing_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma)
+            return azimuth_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma, noise)
+        return body_bearing_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma, noise)
+
+    def _gate_joint(self, vehicle: int, index: int) -> np.ndarray | None:
+        """(4, 4) covariance of (u_index, s): the latest committed pose's joint marginal (one
+        per vehicle and update) plus the commanded steps since, or None."""
+        tr = self.tracks[vehicle]
+        cached = self._gate_covs.get(vehicle)
+        if cached is None:
+            j = tr.last
+            while j > 0 and pose_key(vehicle, j) not in self._pose_tick:
+                j -= 1
+            if pose_key(vehicle, j) not in self._pose_tick:
+                return None
+            try:
+                full = self._smoother.getISAM2().jointMarginalCovariance(
+                    gtsam.KeyVector([pose_key(vehicle, j), SOURCE_KEY])).fullMatrix()
+            except RuntimeError:
+                return None
+            th = tr.poses[j][2]
+            c, sn = math.cos(th), math.sin(th)
+            t = np.zeros((4, 5))
+            t[:2, :2] = [[c, -sn], [sn, c]]
+            t[2:, 3:] = np.eye(2)
+            cached = (j, t @ full @ t.T)
+            self._gate_covs[vehicle] = cached
+        j, joint = cached
+        if index < j:
+            return None
+        joint = joint.copy()
+        for d, _h in tr.steps[j:index]:
+            joint[:2, :2] += self.config.motion.step_covariance(math.atan2(d[1], d[0]), float(np.hypot(*d)))
+        return joint
+
+    def _is_outlier(self, rec: BearingRecord) -> bool:
+        """The gate: |predicted residual| > outlier_gate x its predicted std."""
+        if self.config.outlier_gate <= 0 or self._source is None:
+            return False
+        pose = self.tracks[rec.vehicle].poses[rec.pose_index]
+        m = self.world_azimuth(rec)
+        e = wrap_angle(math.atan2(self._source[1] - pose[1], self._source[0] - pose[0]) - m)
+        g = azimuth_gradient(self._source, pose[:2])
+        var = rec.sigma**2 + (self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0)
+        joint = self._gate_joint(rec.vehicle, rec.pose_index)
+        if joint is not None:
+            h = np.r_[-g, g]
+            var += float(h @ joint @ h)
+        else:
+            var += float(g @ self._source_cov @ g)
+        return abs(e) > self.config.outlier_gate * math.sqrt(var)
+
+    def _count_outlier(self, index: int) -> None:
+        if index in self._outlier_set:    # re-gated after a rollback: counted once
+            return
+        self._outlier_set.add(index)
+        self.outliers += 1
+        self.outlier_indices.append(index)
 
     def _on_bearing(self, rec: BearingRecord) -> None:
         if not self._entered:
             return   # waits in the log (bearings[_pending_from:]) until the source enters
+        refused = self._is_outlier(rec)
+        self._gate_recent.append(refused)
+        if refused:
+            self._count_outlier(len(self.bearings))
+            return
         key = pose_key(rec.vehicle, rec.pose_index)
         in_window = len(self._window.get(key, ())) + self._pending_on.get(key, 0)
         if self._stays_in_window(key, self._tick + 1.0) and in_window < MAX_WINDOW_BEARINGS_PER_POSE:
             self._pending.append((self._bearing_factor(rec), ("bearing", rec)))
             self._pending_on[key] = self._pending_on.get(key, 0) + 1
         else:  # its pose already left the window: straight into the archive
-            self._archive_record(rec, None)
+            self._archive_record(rec)
 
     def _stays_in_window(self, key: int, tick: float) -> bool:
         """True when pose ``key`` is still in the window after the update at ``tick`` (a
@@ -566,64 +668,43 @@ class GraphEstimator(_EstimatorBase):
         return t is not None and t > tick - self.config.lag + 1.0
 
     # -- archive -------------------------------------------------------------------------
-    def _archive_record(self, rec: BearingRecord, pose_cov: np.ndarray | None) -> None:
-        pose = self.tracks[rec.vehicle].poses[rec.pose_index]
-        m = self.world_azimuth(rec)
-        var = rec.sigma**2
-        if rec.frame == "body":
-            var += self.config.odometry_heading_std**2
-        if pose_cov is not None and self._source is not None:
-            from robustloc.graphs.models import azimuth_gradient
-            g = azimuth_gradient(self._source, pose[:2])
-            c, s = math.cos(pose[2]), math.sin(pose[2])
-            r = np.array([[c, -s], [s, c]])
-            var += float(g @ (r @ pose_cov[:2, :2] @ r.T) @ g)
-        self._archive_new.append((np.asarray(pose[:2], dtype=float).copy(), float(m), math.sqrt(var)))
+    def _archive_record(self, rec: BearingRecord) -> None:
+        var = rec.sigma**2 + (self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0)
+        self._archives[rec.vehicle].add(self._walks[rec.vehicle], rec.pose_index, self.world_azimuth(rec), math.sqrt(var))
 
-    @staticmethod
-    def _archive_factor(data: tuple[np.ndarray, float, float]) -> gtsam.CustomFactor:
-        """One archived bearing ``(u, m, sigma)`` as a unary factor on the source: its exact
-        1-row azimuth residual with the pose fixed at ``u``. Error-only calls
-        (IncrementalFixedLagSmoother reports the whole graph's error every update;
-        Gauss-Newton never uses it) return the value of the last linearisation.
-        """
-        u, m, sig = np.asarray(data[0], dtype=float), float(data[1]), float(data[2])
-        noise = gtsam.noiseModel.Isotropic.Sigma(1, sig)
-        last = [None]
+    def _anchors(self) -> dict[int, int]:
+        """Each vehicle's oldest pose in the window after this update (window keys and
+        pending values)."""
+        out: dict[int, int] = {}
+        keys = list(self._pose_tick) + list(self._values.keys())
+        mask = (1 << 32) - 1
+        for key in keys:
+            idx = gtsam.Symbol(key).index()
+            v, i = idx >> 32, idx & mask
+            if i < out.get(v, 1 << 62):
+                out[v] = i
+        return out
 
-        def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
-            if jacobians is None and last[0] is not None:
-                return last[0]
-            d = values.atPoint2(SOURCE_KEY) - u
-            rho2 = d[0] * d[0] + d[1] * d[1]
-            e = math.atan2(d[1], d[0]) - m
-            e = e - 2.0 * math.pi * math.floor((e + math.pi) / (2.0 * math.pi))
-            if jacobians is not None:
-                jacobians[0] = np.array([[-d[1] / rho2, d[0] / rho2]])
-            last[0] = np.array([e])
-            return last[0]
-
-        return gtsam.CustomFactor(noise, [SOURCE_KEY], error)
-
-    @staticmethod
-    def _linear_chunk(data: np.ndarray, s0: np.ndarray) -> gtsam.LinearContainerFactor:
-        """All merged archived bearings ``data`` linearised at the source value ``s0``: the
-        thin QR of the whitened K-row Jacobian ``J = Q R`` gives the 2-row Gaussian
-        ``|R d + Q^T r|^2`` with the same normal equations; as a ``LinearContainerFactor``
-        GTSAM carries it in C++ at no per-update cost, whatever K. It is rebuilt (O(K)
-        numpy) at the current estimate when singles are merged in (every ARCHIVE_CHUNK
-        archived bearings) and whenever the source has moved more than the
-        relinearisation threshold from ``s0``, so it is never stale by more than that."""
-        u, m, sig = data[:, :2], data[:, 2], data[:, 3]
-        d = s0 - u
-        e = np.arctan2(d[:, 1], d[:, 0]) - m
-        e = (e - 2.0 * np.pi * np.floor((e + np.pi) / (2.0 * np.pi))) / sig
-        jac = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.sum(d * d, axis=1)[:, None] / sig[:, None]
-        q, r = np.linalg.qr(jac)
-        jf = gtsam.JacobianFactor(SOURCE_KEY, r, -(q.T @ e), gtsam.noiseModel.Unit.Create(2))
-        lin = gtsam.Values()
-        lin.insert(SOURCE_KEY, np.asarray(s0, dtype=float))
-        return gtsam.LinearContainerFactor(jf, lin)
+    def _archive_factors(self, source: np.ndarray, values: gtsam.Values | None = None) -> list[tuple[int, object]]:
+        """(vehicle, factor) of every non-empty archive at ``source`` and its anchor's
+        current estimate (from ``values`` when the anchor is new, else the smoother)."""
+        out = []
+        anchors = self._anchors()
+        for v, arc in self._archives.items():
+            if not len(arc) or v not in anchors:
+                continue
+            a = anchors[v]
+            key = pose_key(v, a)
+            if values is not None and values.exists(key):
+                p = values.atPose2(key)
+            elif self._values.exists(key):
+                p = self._values.atPose2(key)
+            else:
+                p = self._smoother.calculateEstimatePose2(key)
+            pose = np.array([p.x(), p.y(), p.theta()])
+            out.append((v, arc.factor(self._walks[v], a, pose, source, SOURCE_KEY, key,
+                                      self.config.robust_loss, self.config.robust_k)))
+        return out
 
     def _archive_leaving(self, removals: list[int]) -> bool:
         """Move bearings of poses about to leave the window into the archive."""
@@ -633,12 +714,8 @@ class GraphEstimator(_EstimatorBase):
         for key in leaving:
             entries = self._window.pop(key, [])
             if entries:
-                try:
-                    cov = np.asarray(self._smoother.marginalCovariance(key))
-                except RuntimeError:
-                    cov = None
                 for rec, idx in entries:
-                    self._archive_record(rec, cov)
+                    self._archive_record(rec)
                     removals.append(idx)
                 changed = True
             del self._pose_tick[key]
@@ -653,12 +730,24 @@ class GraphEstimator(_EstimatorBase):
         self._tick += 1.0
         reason = failure = ""
         entering = False
+        entry = None
         if not self._entered:
-            x, _cov, reason = self.observability()
-            if reason == "" and x is not None:
-                entering = True
+            entry = self._entry_test()
+            reason = entry[2]
+            entering = reason == ""
         try:
-            self._commit(entering, x if entering else None)
+            self._commit(entering, entry[0] if entering else None, entry[3] if entering else ())
+            if self._entered and sum(self._gate_recent) >= LOCKOUT_REFUSED:
+                log.warning("the gate refused %d of the last %d bearings: restarting from the records",
+                            sum(self._gate_recent), len(self._gate_recent))
+                self.restarts += 1
+                self._rollback()
+                entry = self._entry_test()
+                reason = entry[2]
+                if reason == "":
+                    self._commit(True, entry[0], entry[3])
+            if self._entered:
+                self._check_stuck()
         except EstimationError as exc:
             failure = str(exc)
             self.failures += 1
@@ -668,7 +757,65 @@ class GraphEstimator(_EstimatorBase):
             reason = failure
         return self._snapshot(reason, failure, 1e3 * (time.perf_counter() - t0))
 
-    def _commit(self, entering: bool, initial: np.ndarray | None) -> None:
+    def _entry_test(self) -> tuple[np.ndarray | None, np.ndarray | None, str, tuple]:
+        """(estimate, cov, reason, outlier indices) of the source before it enters.
+
+        The pseudo-linear checks (two bearings, a baseline, angular spread) first; then the
+        source-only maximum likelihood from range hypotheses (:func:`solve_source`, poses at
+        dead reckoning, the configured robust loss), whose fixed-pose covariance must have
+        std/range below ``entry_rel_range_std``: the pseudo-linear estimate's short-range
+        bias cannot pass it. Re-run only when the bearings have grown by
+        ``resolve_growth`` (amortised O(1) a bearing); otherwise the last answer stands.
+        """
+        x, cov, reason = self.observability()
+        if reason and not (reason.startswith("range not yet resolved") or reason.startswith("estimate lies behind")):
+            self._entry_try = None
+            return x, cov, reason, ()
+        n = len(self.bearings)
+        if self._entry_try is not None and n - self._entry_mark < max(1.0, self.config.resolve_growth * self._entry_mark):
+            t = self._entry_try
+            return t[1], t[2], t[3] or "awaiting more bearings", ()
+        self._entry_mark = n
+        u, m = self.bearing_arrays()
+        rows = self.bearings.array
+        sig = np.sqrt(rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, self.config.odometry_heading_std**2, 0.0))
+        c = self.config
+        try:
+            starts = tuple(p for p in (x, self._entry_try[1] if self._entry_try else None) if p is not None)
+            sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=starts, refine=2)
+        except ObservabilityError as exc:
+            self._entry_try = (n, x, cov, str(exc))
+            return x, cov, str(exc), ()
+        gated = np.abs(sol.z) > c.outlier_gate if c.outlier_gate > 0 else np.zeros(n, dtype=bool)
+        keep = ~gated
+        d = sol.source - u[keep]
+        ahead = np.sum(d * np.stack([np.cos(m[keep]), np.sin(m[keep])], axis=1), axis=1) > 0
+        try:
+            cov_ml = np.linalg.inv(sol.info)
+        except np.linalg.LinAlgError:
+            cov_ml = None
+        rng = float(np.linalg.norm(sol.source - u[-1]))
+        lam = np.linalg.eigvalsh(cov_ml)[-1] if cov_ml is not None else math.inf
+        rel = math.sqrt(lam) / max(rng, 1e-12) if lam >= 0 else math.inf
+        if keep.sum() < MIN_ENTRY_BEARINGS:
+            why = f"need {MIN_ENTRY_BEARINGS} bearings that agree to enter the source, have {int(keep.sum())}"
+        elif ahead.mean() < 0.5:
+            why = "estimate lies behind the bearings"
+        elif not (math.isfinite(rel) and rel <= c.entry_rel_range_std):
+            why = f"range not yet resolved: std/range {rel:.2f} > {c.entry_rel_range_std:.2f}"
+        else:
+            # the range must be bounded on both sides: chi^2 at (1 +- entry_rel_range_std)
+            # times the range (from the latest position) at least ENTRY_CHI2 above the optimum
+            f = (1.0 + 2.0 * c.entry_rel_range_std, 1.0 / (1.0 + 2.0 * c.entry_rel_range_std))
+            prof = range_profile(u[keep], m[keep], sig[keep], u[-1], sol.source, f, c.robust_loss, c.robust_k)
+            rise = float(np.min(prof) - source_chi2(sol.source, u[keep], m[keep], sig[keep], c.robust_loss,
+                                                    c.robust_k))
+            why = "" if rise >= ENTRY_CHI2 else (f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} "
+                                                 f"at x{f[0]:.2f} / x{f[1]:.2f} of the range")
+        self._entry_try = (n, sol.source, cov_ml, why)
+        return sol.source, cov_ml, why, tuple(int(i) for i in np.flatnonzero(gated))
+
+    def _commit(self, entering: bool, initial: np.ndarray | None, gated: tuple = ()) -> None:
         graph = gtsam.NonlinearFactorGraph()
         tags: list[tuple] = []
         removals: list[int] = []
@@ -690,10 +837,15 @@ class GraphEstimator(_EstimatorBase):
             if self.config.source_prior_scale > 0:
                 rho = min(float(np.linalg.norm(x0 - tr.poses[-1][:2])) for tr in self.tracks.values())
                 sigma = self.config.source_prior_scale * max(rho, 1e-9)
+                self._source_prior = (x0.copy(), sigma)
                 graph.add(gtsam.PriorFactorPoint2(SOURCE_KEY, x0, gtsam.noiseModel.Isotropic.Sigma(2, sigma)))
                 tags.append(("source-prior",))
             per_pose: dict[int, int] = {}
-            for rec in self.bearings[self._pending_from or 0:]:
+            skip = set(gated)
+            first = self._pending_from or 0
+            for i, rec in enumerate(self.bearings[first:], start=first):
+                if i in skip:
+                    continue
                 key = pose_key(rec.vehicle, rec.pose_index)
                 # the same cap as for later bearings: a robot that streamed bearings from
                 # one place before the source was observable must not bring thousands of
@@ -703,7 +855,7 @@ class GraphEstimator(_EstimatorBase):
                     graph.add(self._bearing_factor(rec))
                     tags.append(("bearing", rec))
                 else:
-                    self._archive_record(rec, None)
+                    self._archive_record(rec)
         if self._entered or entering:
             stamps[SOURCE_KEY] = self._tick
             self._archive_leaving(removals)
@@ -711,32 +863,14 @@ class GraphEstimator(_EstimatorBase):
             horizon = self._tick - self.config.lag + 1.0
             for k in [k for k, t in self._pose_tick.items() if t <= horizon]:
                 del self._pose_tick[k]
-        merged = 0
         if self._entered or entering:
-            # every ARCHIVE_CHUNK singles become one linear chunk at the current estimate,
-            # and chunks whose linearisation point is stale are rebuilt (one removal each
-            # time, so the source's Python factors are relinearised rarely, not every update)
+            # the archive factors move with the anchors: rebuilt at the current estimate
             s_now = self._source if self._source is not None else np.asarray(initial, dtype=float)
-            merging = len(self._singles) + len(self._archive_new) >= ARCHIVE_CHUNK
-            stale = self._chunk is not None and np.hypot(*(self._chunk[0] - s_now)) > self.config.relinearize_threshold
-            if merging or stale:
-                if merging:
-                    merged = len(self._singles)
-                    removals.extend(sg[3] for sg in self._singles)
-                    rows = [(sg[0][0], sg[0][1], sg[1], sg[2]) for sg in self._singles]
-                    rows += [(a[0][0], a[0][1], a[1], a[2]) for a in self._archive_new]
-                    for row in rows:   # in place, amortised O(1) a row (a failed commit rebuilds all)
-                        if self._archive_rows is None:
-                            self._archive_rows = _Rows(np.array(row, dtype=float))
-                        else:
-                            self._archive_rows.append(row)
-                if self._chunk is not None:
-                    removals.append(self._chunk[1])
-                graph.add(self._linear_chunk(self._archive_rows.array, s_now))
-                tags.append(("chunk", s_now.copy()))
-            for data in ([] if merging else self._archive_new):
-                graph.add(self._archive_factor(data))
-                tags.append(("single", data))
+            for v, f in self._archive_factors(s_now, values):
+                if v in self._chunks:
+                    removals.append(self._chunks[v])
+                graph.add(f)
+                tags.append(("chunk", v))
         try:
             self._smoother.update(graph, values, stamps, removals)
             result = self._smoother.getISAM2Result()
@@ -751,58 +885,189 @@ class GraphEstimator(_EstimatorBase):
         for key in latest:
             if key in self._pose_tick:
                 self._pose_tick[key] = self._tick
-        new_singles: list = []
         for k in self._values.keys():
             self._pose_tick[k] = self._tick
         for tag, idx in zip(tags, indices):
             if tag[0] == "bearing":
                 rec = tag[1]
                 self._window.setdefault(pose_key(rec.vehicle, rec.pose_index), []).append((rec, idx))
-            elif tag[0] == "single":
-                new_singles.append((*tag[1], idx))
             elif tag[0] == "chunk":
-                self._chunk = (tag[1], idx)
-        if merged:
-            self._singles = self._singles[merged:]
-        self._singles.extend(new_singles)
-        self._archive_new = []
+                self._chunks[tag[1]] = idx
         self._pending_on = {}
         self._pending, self._values = [], gtsam.Values()
         if entering:
             self._entered = True
             self._pending_from = None
+            for i in gated:
+                self._count_outlier(i)
+        self._gate_covs = {}
         self._refresh_estimates()
         if self._entered:
             self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
             self._source_cov = np.asarray(self._smoother.marginalCovariance(SOURCE_KEY), dtype=float).copy()
 
+    # -- re-solve ------------------------------------------------------------------------
+    def _graph_bearings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every bearing in the graph as (u (K, 2), world azimuth (K,), sigma (K,)): the
+        archive's rows (poses fixed, effective sigmas) and the window's at their estimates."""
+        parts_u, parts_m, parts_s = [], [], []
+        for arc in self._archives.values():
+            if len(arc) and arc.last is not None:
+                parts_u.append(arc.last[0])
+                parts_m.append(arc.last[1])
+                parts_s.append(arc.last[2])
+        recs = [rec for entries in self._window.values() for rec, _idx in entries]
+        if recs:
+            parts_u.append(np.array([self.tracks[r.vehicle].poses[r.pose_index][:2] for r in recs]))
+            parts_m.append(np.array([self.world_azimuth(r) for r in recs]))
+            parts_s.append(np.array([math.sqrt(r.sigma**2 + (self.config.odometry_heading_std**2
+                                                            if r.frame == "body" else 0.0)) for r in recs]))
+        if not parts_m:
+            return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+        return np.concatenate(parts_u), np.concatenate(parts_m), np.concatenate(parts_s)
+
+    def _check_stuck(self) -> None:
+        """Re-solve the source from range hypotheses (poses held at their estimates) each
+        time the bearings in the graph have grown by ``resolve_growth``; when that lowers
+        their chi^2 by more than ``resolve_chi2``, rebuild the smoother there. Amortised
+        O(1) a bearing; a rebuild is O(window + archive)."""
+        c = self.config
+        n = self.archived_bearings + sum(len(v) for v in self._window.values())
+        if n - self._check_mark < max(1.0, c.resolve_growth * self._check_mark):
+            return
+        self._check_mark = n
+        self._refresh_estimates(full=True)
+        u, m, sig = self._graph_bearings()
+        if len(m) < 2:
+            return
+        try:
+            sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=(self._source,))
+        except ObservabilityError:
+            return
+        now = float(source_chi2(self._source, u, m, sig, c.robust_loss, c.robust_k))
+        if now - sol.chi2 > c.resolve_chi2:
+            log.info("source re-solved: chi2 %.1f -> %.1f; rebuilding the smoother", now, sol.chi2)
+            self._rebuild(sol.source)
+            self.resolves += 1
+
+    def _window_prior(self, vehicle: int, index: int) -> gtsam.PriorFactorPose2:
+        """Prior on pose ``index`` equal to what the marginalised older poses leave on it:
+        start prior plus the odometry up to it (dead reckoning, random-walk covariance
+        ``S = Sigma_start + sum_i Q_i``; heading from its own step). Exact in the world-frame
+        translation, since archived bearings do not touch the poses."""
+        c = self.config
+        tr = self.tracks[vehicle]
+        start = tr.start
+        cov = np.zeros((3, 3))
+        cov[:2, :2] = np.eye(2) * c.start_position_std**2
+        pose = start.copy()
+        if index > 0:
+            d = np.array([st[0] for st in tr.steps[:index]], dtype=float)
+            pose[:2] = start[:2] + d.sum(axis=0)
+            pose[2] = tr.steps[index - 1][1]
+            q = c.motion.step_covariance(np.arctan2(d[:, 1], d[:, 0]), np.hypot(d[:, 0], d[:, 1]))
+            cov[:2, :2] += q.sum(axis=0)
+            cov[2, 2] = c.odometry_heading_std**2
+        else:
+            cov[2, 2] = c.start_heading_std**2
+        cth, sth = math.cos(pose[2]), math.sin(pose[2])
+        r = np.array([[cth, -sth], [sth, cth]])
+        cov[:2, :2] = r.T @ cov[:2, :2] @ r          # Pose2 tangent is body-frame
+        cov[:2, :2] += np.eye(2) * 1e-18
+        return gtsam.PriorFactorPose2(pose_key(vehicle, index), gtsam.Pose2(*pose),
+                                      gtsam.noiseModel.Gaussian.Covariance(cov))
+
+    def _rebuild(self, source: np.ndarray) -> None:
+        """A new smoother holding the same information at ``source``: per vehicle the prior
+        of :meth:`_window_prior` on its oldest window pose, the window's odometry and
+        bearings, and the archive as one linear chunk at ``source``. Window poses keep
+        their insertion ticks, so they leave the window when they would have."""
+        c = self.config
+        smoother = self._new_smoother()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        stamps: dict[int, float] = {}
+        tags: list[tuple] = []
+        for v, tr in self.tracks.items():
+            idx = [k for k in range(tr.last + 1) if pose_key(v, k) in self._pose_tick]
+            if not idx:
+                continue
+            first = idx[0]
+            graph.add(self._window_prior(v, first))
+            tags.append(("prior",))
+            for k in range(first, tr.last + 1):
+                key = pose_key(v, k)
+                values.insert(key, gtsam.Pose2(*tr.poses[k]))
+                stamps[key] = self._pose_tick.get(key, self._tick)
+                if k > first:
+                    d, h = tr.steps[k - 1]
+                    graph.add(odometry_factor(pose_key(v, k - 1), key, d, h, c.motion, c.odometry_heading_std))
+                    tags.append(("odometry",))
+        values.insert(SOURCE_KEY, np.asarray(source, dtype=float))
+        stamps[SOURCE_KEY] = self._tick
+        if self._source_prior is not None and c.source_prior_scale > 0:
+            graph.add(gtsam.PriorFactorPoint2(SOURCE_KEY, self._source_prior[0],
+                                              gtsam.noiseModel.Isotropic.Sigma(2, self._source_prior[1])))
+            tags.append(("source-prior",))
+        for key, entries in self._window.items():
+            for rec, _idx in entries:
+                graph.add(self._bearing_factor(rec))
+                tags.append(("bearing", rec))
+        s0 = np.asarray(source, dtype=float)
+        for v, f in self._archive_factors(s0, values):
+            graph.add(f)
+            tags.append(("chunk", v))
+        try:
+            smoother.update(graph, values, stamps)
+            indices = list(smoother.getISAM2Result().getNewFactorsIndices())
+        except RuntimeError as exc:
+            log.warning("rebuild at the re-solved source failed (%s); keeping the incremental solution",
+                        str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            return
+        self._smoother = smoother
+        self._chunks = {}
+        window: dict[int, list] = {}
+        for tag, i in zip(tags, indices):
+            if tag[0] == "bearing":
+                rec = tag[1]
+                window.setdefault(pose_key(rec.vehicle, rec.pose_index), []).append((rec, i))
+            elif tag[0] == "chunk":
+                self._chunks[tag[1]] = i
+        self._window = window
+        self._refresh_estimates(full=True)
+        self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
+        self._source_cov = np.asarray(self._smoother.marginalCovariance(SOURCE_KEY), dtype=float).copy()
+        self._gate_covs = {}
+
     def _rollback(self) -> None:
         """Rebuild a working smoother from the records after GTSAM refused an update.
 
-        Window poses are re-added from their estimates (prior on each vehicle's oldest
-        window pose, then its odometry); archived bearings and committed window bearings
-        are re-added when the source was in; the failed update's bearings are kept in the
-        records (nothing accepted is lost) and go back to the pending list with the source
-        out of the graph, so they re-enter through the observability check.
+        Window poses are re-added from their estimates (on each vehicle's oldest window
+        pose the exact marginal of the older chain, :meth:`_window_prior`, then the
+        odometry); every bearing is kept in the records (nothing accepted is lost) and goes
+        back to the pending list with the source out of the graph, so they re-enter
+        through the entry test, the gate's earlier verdicts forgotten.
         """
         c = self.config
         self._smoother = self._new_smoother()
         self._pending, self._values = [], gtsam.Values()
         self._window, self._pose_tick = {}, {}
-        self._archive_new, self._singles, self._chunk, self._archive_rows = [], [], None, None
+        self._archives = {v: BearingArchive() for v in self.tracks}
+        self._chunks = {}
         self._pending_on = {}
         self._entered = False
         self._source = self._source_cov = None
         self._pending_from = 0
+        self._outlier_set, self.outlier_indices, self.outliers = set(), [], 0
+        self._gate_recent.clear()
+        self._entry_try, self._entry_mark, self._check_mark = None, 0, 0
+        self._source_prior = None
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         lo = max(0, int(self.config.lag) - 2)
         for v, tr in self.tracks.items():
             first = max(0, tr.last - lo)
             key = pose_key(v, first)
-            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.start_position_std, c.start_position_std,
-                                                                c.start_heading_std]))
-            graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(*tr.poses[first]), noise))
+            graph.add(self._window_prior(v, first))
             values.insert(key, gtsam.Pose2(*tr.poses[first]))
             for k in range(first + 1, tr.last + 1):
                 d, h = tr.steps[k - 1]
@@ -819,9 +1084,7 @@ class GraphEstimator(_EstimatorBase):
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
             for v, tr in self.tracks.items():
                 key = pose_key(v, tr.last)
-                noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.start_position_std, c.start_position_std,
-                                                                    c.start_heading_std]))
-                graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(*tr.poses[tr.last]), noise))
+                graph.add(self._window_prior(v, tr.last))
                 values.insert(key, gtsam.Pose2(*tr.poses[tr.last]))
             stamps = {k: self._tick for k in values.keys()}
             self._smoother.update(graph, values, stamps)
@@ -849,7 +1112,7 @@ class GraphEstimator(_EstimatorBase):
         if self._entered and self._source is not None:
             return EstimateSnapshot(self.step, self._source.copy(), self._source_cov.copy(), poses, True, "",
                                     len(self.bearings), ms, failure)
-        x, cov, why = self.observability()
+        x, cov, why = self.observability()   # before entry: the pseudo-linear estimate, as planned on
         return EstimateSnapshot(self.step, x, cov, poses, False, reason or why, len(self.bearings), ms, failure)
 
     # -- queries -------------------------------------------------------------------------
@@ -859,7 +1122,7 @@ class GraphEstimator(_EstimatorBase):
 
     @property
     def archived_bearings(self) -> int:
-        return (len(self._archive_rows) if self._archive_rows is not None else 0) + len(self._singles)
+        return sum(len(a) for a in self._archives.values())
 
     def joint_covariance(self, vehicle: int) -> np.ndarray | None:
         """(4, 4) joint covariance of (u_K, s) in the world frame, from iSAM2.

@@ -7,6 +7,10 @@ toward +y) and the source ``Point2`` (numpy array of shape (2,)).
 * :func:`body_bearing_factor` — body-frame bearing: GTSAM's ``BearingFactor2D``.
 * :func:`odometry_factor` — one motion step (eq. 11) as a world-frame displacement
   with the motion model's covariance ``Q(a, r)`` plus the heading after the step.
+* :func:`bearing_noise` — the bearings' noise model: Gaussian, or GTSAM's ``Robust``
+  wrapper with a Huber or Cauchy M-estimator; :func:`robust_loss` and
+  :func:`robust_weight` are the same functions on numpy arrays of whitened residuals
+  (for the archive and the source-only solves), equal to GTSAM's ``mEstimator``.
 
 Residual functions are pure (``*_error``) and fill Jacobians only when asked (STYLE §2);
 the ``CustomFactor`` adapters are one line each.
@@ -73,9 +77,54 @@ def odometry_error(pose_a: gtsam.Pose2, pose_b: gtsam.Pose2, displacement: np.nd
     return err
 
 
-def azimuth_factor(pose_key: int, source_key: int, measured: float, sigma: float) -> gtsam.CustomFactor:
-    """World-frame azimuth ``measured`` (rad) of the source from the pose, std ``sigma`` (rad)."""
-    noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
+#: robust losses of the bearing factors: "none" (Gaussian), "huber", "cauchy"
+ROBUST_LOSSES = ("none", "huber", "cauchy")
+
+
+def bearing_noise(sigma: float, loss: str = "none", k: float = 3.0):
+    """1-D noise model of a bearing of std ``sigma`` (rad): Gaussian, or GTSAM's
+    ``noiseModel.Robust`` with ``mEstimator.Huber(k)`` / ``Cauchy(k)``; ``k`` is in
+    sigmas (the M-estimator sees the whitened residual ``e / sigma``)."""
+    base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
+    if loss == "none":
+        return base
+    if loss == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(float(k)), base)
+    if loss == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(float(k)), base)
+    raise InputError(f"robust loss must be one of {', '.join(ROBUST_LOSSES)}, got {loss!r}")
+
+
+def robust_loss(z, loss: str = "none", k: float = 3.0) -> np.ndarray:
+    """rho(z) of whitened residuals ``z`` (GTSAM's ``mEstimator.loss``; z^2/2 for "none").
+    Twice the sum over the bearings is the chi^2 the estimators report."""
+    z = np.abs(np.asarray(z, dtype=float))
+    if loss == "none":
+        return 0.5 * z * z
+    if loss == "huber":
+        return np.where(z <= k, 0.5 * z * z, k * z - 0.5 * k * k)
+    if loss == "cauchy":
+        return 0.5 * k * k * np.log1p((z / k) ** 2)
+    raise InputError(f"robust loss must be one of {', '.join(ROBUST_LOSSES)}, got {loss!r}")
+
+
+def robust_weight(z, loss: str = "none", k: float = 3.0) -> np.ndarray:
+    """IRLS weight rho'(z)/z of whitened residuals ``z`` (GTSAM's ``mEstimator.weight``)."""
+    z = np.abs(np.asarray(z, dtype=float))
+    if loss == "none":
+        return np.ones_like(z)
+    if loss == "huber":
+        return np.where(z <= k, 1.0, k / np.maximum(z, 1e-300))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (z / k) ** 2)
+    raise InputError(f"robust loss must be one of {', '.join(ROBUST_LOSSES)}, got {loss!r}")
+
+
+def azimuth_factor(pose_key: int, source_key: int, measured: float, sigma: float,
+                   noise=None) -> gtsam.CustomFactor:
+    """World-frame azimuth ``measured`` (rad) of the source from the pose, std ``sigma`` (rad).
+    ``noise``: a 1-D noise model to use instead (e.g. :func:`bearing_noise` with a loss)."""
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma)) if noise is None else noise
     m = float(measured)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
@@ -85,9 +134,11 @@ def azimuth_factor(pose_key: int, source_key: int, measured: float, sigma: float
     return gtsam.CustomFactor(noise, [pose_key, source_key], error)
 
 
-def body_bearing_factor(pose_key: int, source_key: int, measured: float, sigma: float) -> gtsam.BearingFactor2D:
-    """Body-frame bearing (rad, from the robot's heading toward its right = +y side)."""
-    noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
+def body_bearing_factor(pose_key: int, source_key: int, measured: float, sigma: float,
+                        noise=None) -> gtsam.BearingFactor2D:
+    """Body-frame bearing (rad, from the robot's heading toward its right = +y side);
+    ``noise`` as in :func:`azimuth_factor`."""
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma)) if noise is None else noise
     return gtsam.BearingFactor2D(pose_key, source_key, gtsam.Rot2(float(measured)), noise)
 
 

@@ -96,11 +96,10 @@ def test_bearings_streamed_from_one_place_enter_the_window_capped():
     assert max(len(v) for v in est._window.values()) <= E.MAX_WINDOW_BEARINGS_PER_POSE
     factors = est._smoother.getFactors()
     on_source = sum(1 for i in range(factors.size()) if factors.exists(i) and len(factors.at(i).keys()) == 2
-                    and E.SOURCE_KEY in factors.at(i).keys())
+                    and E.SOURCE_KEY in factors.at(i).keys() and i not in est._chunks.values())
     assert on_source <= 2 * E.MAX_WINDOW_BEARINGS_PER_POSE
-    archived = 0 if est._archive_rows is None else len(est._archive_rows)
     in_window = sum(len(v) for v in est._window.values())
-    assert archived + len(est._singles) + len(est._archive_new) + in_window == len(est.bearings) == 600
+    assert est.archived_bearings + in_window == len(est.bearings) == 600
     err = np.linalg.norm(snap.source - SOURCE)
     assert err < 3 * math.sqrt(np.linalg.eigvalsh(snap.source_cov)[-1])
 

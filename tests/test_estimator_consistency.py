@@ -1,0 +1,204 @@
+"""GraphEstimator against the batch optimum, its NEES at every step, its robust bearings.
+
+Runs are simulated with the grid benchmark's own driver (benchmarks/estimator_grid.py:
+circle at the initial range, commanded odometry, noisy truth), seeded, CI-sized.
+"""
+
+import importlib.util
+import math
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robustloc.errors import InputError
+from robustloc.graphs import estimator as E
+from robustloc.graphs.batch import batch_optimum
+from robustloc.graphs.models import MotionNoise, azimuth, motion_step, uniform_std, wrap_angle
+
+_spec = importlib.util.spec_from_file_location(
+    "estimator_grid", Path(__file__).resolve().parents[1] / "benchmarks" / "estimator_grid.py")
+grid = importlib.util.module_from_spec(_spec)
+sys.modules["estimator_grid"] = grid           # dataclasses look their module up
+_spec.loader.exec_module(grid)
+
+SIGMA = uniform_std(math.radians(10.0))
+
+
+def _runs(case, seeds, config=None, batch=True):
+    return [grid.simulate(case, s, config or E.EstimatorConfig(), batch=batch) for s in seeds]
+
+
+@pytest.mark.parametrize("name,per_run", [
+    ("far-5x-paper", 0.25),      # the users' case: source 5 m, 120 steps of 0.01 m
+    ("student-t", 0.25),         # heavy-tailed bearings (nu = 3)
+    ("odometry-100x", 0.25),     # odometry errors 100x the paper's
+])
+def test_incremental_matches_the_batch_optimum(name, per_run):
+    """Over 12 seeded runs: median final error within 1.1x the batch optimum's on the same
+    records, and in every run the two estimates within ``per_run`` batch sigmas (the
+    smoother and the batch solve the same problem; what is left is the linearisation of
+    the marginalised window and the archive's bridge approximation)."""
+    case = grid.CASES[name]
+    src = case.distance * np.array([math.cos(math.radians(case.direction)), math.sin(math.radians(case.direction))])
+    errs, berrs, gaps = [], [], []
+    for seed in range(12):
+        est = _estimator_after(case, seed)
+        ref = batch_optimum(est)
+        s = est.source_estimate()
+        errs.append(np.linalg.norm(s - src))
+        berrs.append(np.linalg.norm(ref.source - src))
+        gaps.append(np.linalg.norm(s - ref.source) / math.sqrt(np.linalg.eigvalsh(ref.source_cov)[-1]))
+    assert np.median(errs) <= 1.1 * np.median(berrs)
+    assert max(gaps) < per_run, np.round(gaps, 3)
+
+
+def _estimator_after(case, seed, config=None):
+    """The estimator of one simulated run, at its last step."""
+    holder = {}
+    real = E.GraphEstimator.__init__
+
+    def spy(self, cfg=None):
+        real(self, cfg)
+        holder["est"] = self
+
+    E.GraphEstimator.__init__ = spy
+    try:
+        grid.simulate(case, seed, config or E.EstimatorConfig(), batch=False)
+    finally:
+        E.GraphEstimator.__init__ = real
+    return holder["est"]
+
+
+@pytest.mark.parametrize("name,n", [("gaussian", 48), ("odometry-50x", 40)])
+def test_nees_band_at_every_checkpoint(name, n):
+    """Mean NEES over ``n`` seeded runs at every 10th step once half the runs have entered.
+
+    For a consistent estimator NEES ~ chi^2(2): the mean of n has std 2/sqrt(n) (0.29 for
+    n = 48, 0.32 for n = 40), so the band [1, 4] lies more than 3 std from 2 on either
+    side. ``odometry-50x`` is where archiving bearings as independent failed (NEES 5-22):
+    there the position random walk dominates the error."""
+    case = grid.CASES[name]
+    runs = _runs(case, range(1000, 1000 + n), batch=False)
+    nees = np.array([r["nees"] for r in runs])
+    entered = np.isfinite(nees)
+    first = int(np.argmax(entered.mean(axis=0) >= 0.5))
+    assert entered[:, -1].all()
+    means = [np.mean(nees[entered[:, j], j]) for j in range(first, nees.shape[1], 10)] + [np.mean(nees[:, -1])]
+    assert len(means) >= 5
+    assert all(1.0 <= m <= 4.0 for m in means), np.round(means, 2)
+
+
+def drive(est, steps, seed=0, inject=None, source=np.array([0.0, 1.0])):
+    """Paper circle; ``inject = (step, offset)`` adds one extra bearing ``offset`` rad off."""
+    rng = np.random.default_rng(seed)
+    u = np.zeros(2)
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    snaps = []
+    for k in range(steps + 1):
+        if k:
+            a = azimuth(source, u) + math.pi / 2
+            r, at = MotionNoise().sample(rng, a, 0.01)
+            u = motion_step(u, at, r)
+            est.add_odometry(1, 0.01 * np.array([math.cos(a), math.sin(a)]), a)
+        est.add_bearing(1, wrap_angle(azimuth(source, u) + rng.uniform(-math.radians(10), math.radians(10))))
+        if inject is not None and k == inject[0]:
+            est.add_bearing(1, wrap_angle(azimuth(source, u) + inject[1]))
+        snaps.append(est.update())
+    return snaps
+
+
+@pytest.mark.parametrize("at", [5, 80])     # before the source enters, and after
+def test_injected_outlier_is_counted_kept_and_does_not_drag(at):
+    clean = drive(E.GraphEstimator(), 120, seed=3)
+    est = E.GraphEstimator()
+    dirty = drive(est, 120, seed=3, inject=(at, math.radians(120.0)))
+    sig = math.sqrt(np.linalg.eigvalsh(clean[-1].source_cov)[-1])
+    assert np.linalg.norm(dirty[-1].source - clean[-1].source) < sig
+    assert est.outliers == 1
+    assert len(est.bearings) == len(clean) + 1           # kept in the records
+    idx = est.outlier_indices[0]
+    assert abs(wrap_angle(est.bearings[idx].azimuth - est.bearings[idx - 1].azimuth)) > math.radians(90)
+
+
+def test_outlier_handling_is_deterministic():
+    """Same input, same bits: the service replays journals."""
+    a, b = E.GraphEstimator(), E.GraphEstimator()
+    sa = drive(a, 100, seed=8, inject=(60, 2.0))
+    sb = drive(b, 100, seed=8, inject=(60, 2.0))
+    assert a.outlier_indices == b.outlier_indices == [61]
+    for x, y in zip(sa, sb):
+        assert (x.source is None) == (y.source is None)
+        if x.source is not None:
+            assert np.array_equal(x.source, y.source) and np.array_equal(x.source_cov, y.source_cov)
+
+
+def test_stuck_solution_is_re_solved():
+    """Put the smoother at a wrong source (what a biased entry used to do); the next
+    re-solve check finds the lower chi^2 and rebuilds there."""
+    est = E.GraphEstimator()
+    snaps = drive(est, 60, seed=2)
+    good = snaps[-1].source.copy()
+    est._rebuild(np.array([0.0, 0.25]))              # far from the optimum near (0, 1)
+    est._check_mark = 0                              # check at the next update
+    s = drive_more(est, 1, seed=2)
+    assert est.resolves >= 1
+    assert np.linalg.norm(s.source - good) < math.sqrt(np.linalg.eigvalsh(s.source_cov)[-1])
+
+
+def drive_more(est, steps, seed):
+    rng = np.random.default_rng(seed + 99)
+    src = np.array([0.0, 1.0])
+    for _ in range(steps):
+        u = est.pose(1)[:2]
+        a = azimuth(src, u) + math.pi / 2
+        est.add_odometry(1, 0.01 * np.array([math.cos(a), math.sin(a)]), a)
+        est.add_bearing(1, wrap_angle(azimuth(src, u + 0.01 * np.array([math.cos(a), math.sin(a)]))
+                                      + rng.uniform(-0.1, 0.1)))
+        s = est.update()
+    return s
+
+
+def test_rebuild_at_the_same_source_keeps_the_solution():
+    """The window prior of a rebuild is the exact marginal of the dropped chain."""
+    est = E.GraphEstimator(E.EstimatorConfig(motion=MotionNoise(0.5, math.radians(5.0))))
+    snaps = drive(est, 80, seed=4)
+    before, cov = snaps[-1].source.copy(), snaps[-1].source_cov.copy()
+    est._rebuild(before)
+    assert np.linalg.norm(est._source - before) < 1e-2 * math.sqrt(np.trace(cov))
+    assert np.allclose(est._source_cov, cov, rtol=0.05)   # the chain marginal, relinearised in Pose2
+
+
+@pytest.mark.parametrize("scale", [1.0, 100.0])
+def test_short_window_matches_full_smoothing_when_odometry_dominates(scale):
+    """The archive conditioned on the oldest window pose keeps the random walk's
+    correlation: a window of 5 gives the full smoother's covariance within 5 % and its
+    estimate within 0.15 sigma, also at 100x the paper's odometry errors (100 % step and
+    10 deg heading bounds: what is left is the linearisation of the marginalised window).
+    Archived bearings treated as independent gave 0.73x the variance along track here."""
+    motion = MotionNoise(0.01 * scale, math.radians(0.1) * scale)
+    short = drive(E.GraphEstimator(E.EstimatorConfig(lag=5, motion=motion)), 120, seed=6)
+    full = drive(E.GraphEstimator(E.EstimatorConfig(lag=100_000, motion=motion)), 120, seed=6)
+    sig = math.sqrt(np.linalg.eigvalsh(full[-1].source_cov)[-1])
+    assert np.linalg.norm(short[-1].source - full[-1].source) < 0.15 * sig
+    assert np.allclose(short[-1].source_cov, full[-1].source_cov, rtol=0.05)
+
+
+def test_far_source_enters_without_short_range_bias():
+    """The users' far case: wherever the source enters, its range at entry is not the
+    pseudo-linear estimate's short range (0.02-0.4 m for a source 5 m away)."""
+    case = grid.CASES["far-5x-paper"]
+    for seed in range(6):
+        est = _estimator_after(case, seed)
+        assert est.observable
+        rng = float(np.linalg.norm(est._source_prior[0]))
+        assert rng > 1.5, rng
+
+
+@pytest.mark.parametrize("field,value", [("robust_loss", "tukey"), ("robust_k", 0.0), ("outlier_gate", -1.0),
+                                         ("resolve_chi2", float("nan")), ("resolve_growth", 0.0)])
+def test_config_rejects_bad_robust_settings(field, value):
+    with pytest.raises(InputError):
+        replace(E.EstimatorConfig(), **{field: value})
