@@ -80,31 +80,31 @@ def crlb_sqrt_trace(truth: list[dict], sigma: float) -> float:
     return math.sqrt(np.trace(np.linalg.inv(info)))
 
 
-def test_thirty_step_mission_converges_journals_every_bearing_and_plan(tmp_path):
-    m = Mission(tmp_path, steps=30)
+def test_forty_step_mission_converges_journals_every_bearing_and_plan(tmp_path):
+    m = Mission(tmp_path, steps=40)
     try:
         with Service(m.config, session=m.pair.a) as svc:
             m.start_sims()
             assert svc.wait(timeout=60), "mission did not complete"
-            assert wait_until(lambda: len(m.estimates) >= 30, 5)
+            assert wait_until(lambda: len(m.estimates) >= 40, 5)
             state = svc.core.state()
         m.stop_sims()
     finally:
         m.close()
     assert state["mission"]["state"] == "completed"
-    assert state["mission"]["steps"] == {1: 30}
+    assert state["mission"]["steps"] == {1: 40}
     # every bearing the rover took (the arming look, then one per step) is in the journal, once
     with Journal(tmp_path / "journal.db") as j:
         bearings = [e.payload for e in j.events(("bearing",))]
         plans = [e.payload for e in j.events(("plan",))]
-    assert len(bearings) == 31
-    assert len({(b["time"], b["azimuth"]) for b in bearings}) == 31
+    assert len(bearings) == 41
+    assert len({(b["time"], b["azimuth"]) for b in bearings}) == 41
     # the plan topic carried every heading the journal decided
     assert [round(p.heading, 12) for p in m.plans] == [round(p["heading"], 12) for p in plans]
-    assert len(plans) == 30
+    assert len(plans) == 40
     # converged: within 5 sqrt(tr CRLB) of the truth (CRLB of the path actually driven,
     # sigma = 10 deg / sqrt(3)); the first-order bound of an efficient estimator is 1x,
-    # 5x leaves room for the bias of a 30-bearing, 0.3 m baseline problem
+    # 5x leaves room for the bias of a 40-bearing, 0.4 m baseline problem
     final = m.estimates[-1]
     assert final.observable
     err = math.dist(final.source, PAPER.source)
