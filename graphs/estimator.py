@@ -34,6 +34,10 @@ indeterminant-system error is caught, the graph is rolled back to its last good 
 and the snapshot reports which variable was unconstrained; nothing is raised for a valid
 measurement sequence. Invalid input raises :class:`robustloc.errors.InputError` and
 changes nothing.
+
+Where the parts live: the configuration, the records and the input checks both estimators
+share in :mod:`robustloc.graphs.records`; the graph estimator's entry, gate and recovery in
+:mod:`robustloc.graphs.graph_recovery`; its archive in :mod:`robustloc.graphs.archive`.
 """
 
 from __future__ import annotations
@@ -43,19 +47,23 @@ import logging
 import math
 import re
 import time
-from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 
 from robustloc.errors import EstimationError, InputError, ObservabilityError
-from robustloc.graphs.criteria import angular_spread, pseudo_linear_estimate, uncertainty_covariance
-from robustloc.graphs.archive import GROWTH, BearingArchive, RandomWalk, Rows, floored_step_covariance
-from robustloc.graphs.batch import range_profile, solve_source, source_chi2
+from robustloc.graphs.archive import GROWTH, BearingArchive, RandomWalk, floored_step_covariance
+from robustloc.graphs.criteria import uncertainty_covariance
+from robustloc.graphs.factors import azimuth_factor, bearing_noise, body_bearing_factor, odometry_factor
+from robustloc.graphs.graph_recovery import GraphEstimatorRecovery
 from robustloc.graphs.keys import SOURCE_KEY, describe_key, pose_key  # noqa: F401 (public here too)
-from robustloc.graphs.factors import (ROBUST_LOSSES, azimuth_factor, bearing_noise, body_bearing_factor,
-                                      odometry_factor)
-from robustloc.graphs.models import MotionNoise, azimuth_gradient, check_angle, check_point, wrap_angle
+from robustloc.graphs.records import (  # noqa: F401  (the estimators' public records, importable from here)
+    BearingLog,
+    BearingRecord,
+    EstimateSnapshot,
+    EstimatorBase,
+    EstimatorConfig,
+)
 
 log = logging.getLogger(__name__)
 
@@ -63,134 +71,18 @@ log = logging.getLogger(__name__)
 #: streaming while the robot stands) go straight to the archive, with the pose fixed at
 #: its estimate, so the window's size does not grow with the bearing rate
 MAX_WINDOW_BEARINGS_PER_POSE = 4
-#: the source enters when the range profile's chi^2 rises by this much at
-#: (1 +- entry_rel_range_std) times the maximum-likelihood range (about 2 sigma each side)
-ENTRY_CHI2 = 4.0
 #: if the gate refuses at least LOCKOUT_REFUSED of the last LOCKOUT_WINDOW bearings, the
 #: estimate is what is wrong: the estimator restarts from its records (re-entry, gate reset)
 LOCKOUT_WINDOW = 10
-#: fewest bearings (after the gate) the source enters with: at least 3 degrees of freedom
-#: left in its fit, so one early bearing cannot place it alone
-MIN_ENTRY_BEARINGS = 5
 LOCKOUT_REFUSED = 5
-@dataclass(frozen=True)
-class EstimatorConfig:
-    """Noise model and policy of an estimator.
-
-    bearing_std: default bearing std, rad (bound/sqrt(3) for a uniform error).
-    motion: motion-noise model of one step (eq. 11).
-    heading_std: std of the heading measured after each step, rad (default: motion's).
-    start_position_std / start_heading_std: prior on each vehicle's first pose (m, rad).
-    lag: fixed-lag window, in updates; poses older than this are marginalised.
-    entry_rel_range_std: the source enters the graph when the source-only maximum
-        likelihood's largest std / range is below this and its range profile rises by
-        ENTRY_CHI2 at (1 +- 2 x this) times its range.
-    min_spread: minimum angular spread of the bearing lines before entry, rad.
-    relinearize_threshold: iSAM2 relinearisation threshold.
-    source_prior_scale: when the source enters, a diffuse Gaussian prior centred on the
-        pseudo-linear initial estimate with std ``source_prior_scale x`` its range is added
-        (0 disables it). It keeps the system determinate while the range is still weakly
-        observed (Gauss-Newton otherwise runs the source off to infinity); its pull on a
-        converged estimate is negligible (information 1/(10 rho)^2 against the bearings').
-    optimizer: iSAM2 step, "gauss-newton" (default: the entry check hands it a
-        well-conditioned start) or "dogleg" (trust region; evaluates the nonlinear error of
-        the whole window each update, several times slower in Python factors).
-    robust_loss: M-estimator on every bearing factor, "huber" (default), "cauchy" or
-        "none" (Gaussian); ``robust_k`` its threshold in sigmas of the bearing.
-    outlier_gate: a bearing whose predicted residual exceeds this many standard deviations
-        of its prediction (bearing noise plus the pose's and source's uncertainty) is an
-        outlier: counted in ``GraphEstimator.outliers``, kept in ``bearings``, never put in
-        the graph (0 disables the gate).
-    resolve_chi2: when the bearings have grown by ``resolve_growth`` (relative) since the
-        last check, the source is re-solved from range hypotheses with the poses held at
-        their estimates; if that lowers the bearings' chi^2 by more than this, the
-        smoother is rebuilt at the re-solved source (the incremental solution was stuck).
-    """
-
-    bearing_std: float = math.radians(10.0) / math.sqrt(3.0)
-    motion: MotionNoise = field(default_factory=MotionNoise)
-    heading_std: float | None = None
-    start_position_std: float = 1e-6
-    start_heading_std: float = math.radians(1.0)
-    lag: int = 10
-    entry_rel_range_std: float = 0.5
-    min_spread: float = math.radians(2.0)
-    relinearize_threshold: float = 1e-3
-    optimizer: str = "gauss-newton"
-    source_prior_scale: float = 10.0
-    robust_loss: str = "huber"
-    robust_k: float = 3.0
-    outlier_gate: float = 5.0
-    resolve_chi2: float = 4.0
-    resolve_growth: float = 0.1
-
-    def __post_init__(self) -> None:
-        for name in ("bearing_std", "start_position_std", "start_heading_std", "entry_rel_range_std",
-                     "relinearize_threshold"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise InputError(f"EstimatorConfig.{name} must be a finite positive number, got {v!r}")
-        if self.heading_std is not None and not (math.isfinite(self.heading_std) and self.heading_std > 0):
-            raise InputError(f"EstimatorConfig.heading_std must be positive, got {self.heading_std!r}")
-        if not (isinstance(self.lag, int) and self.lag >= 2):
-            raise InputError(f"EstimatorConfig.lag must be an integer >= 2, got {self.lag!r}")
-        if not (math.isfinite(self.source_prior_scale) and self.source_prior_scale >= 0):
-            raise InputError(f"EstimatorConfig.source_prior_scale must be >= 0, got {self.source_prior_scale!r}")
-        if self.optimizer not in ("gauss-newton", "dogleg"):
-            raise InputError(f"EstimatorConfig.optimizer must be 'gauss-newton' or 'dogleg', got {self.optimizer!r}")
-        if self.robust_loss not in ROBUST_LOSSES:
-            raise InputError(f"EstimatorConfig.robust_loss must be one of {', '.join(ROBUST_LOSSES)}, "
-                             f"got {self.robust_loss!r}")
-        for name in ("robust_k", "resolve_chi2", "resolve_growth"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise InputError(f"EstimatorConfig.{name} must be a finite positive number, got {v!r}")
-        if not (isinstance(self.outlier_gate, (int, float)) and math.isfinite(self.outlier_gate)
-                and self.outlier_gate >= 0):
-            raise InputError(f"EstimatorConfig.outlier_gate must be >= 0 (0: off), got {self.outlier_gate!r}")
-        if not (math.isfinite(self.min_spread) and 0 <= self.min_spread < math.pi):
-            raise InputError(f"EstimatorConfig.min_spread must be in [0, pi), got {self.min_spread!r}")
-
-    @property
-    def odometry_heading_std(self) -> float:
-        return self.heading_std if self.heading_std is not None else max(self.motion.heading_std, 1e-6)
 
 
-@dataclass(frozen=True, slots=True)
-class BearingRecord:
-    """One accepted bearing: ``azimuth`` in its ``frame``; ``world_azimuth`` at acceptance."""
-
-    vehicle: int
-    pose_index: int
-    azimuth: float
-    frame: str
-    sigma: float
 
 
-@dataclass(frozen=True)
-class EstimateSnapshot:
-    """What an update produced. Source fields are None before any estimate exists.
-
-    source: (2,) m, world; source_cov: (2, 2) m^2; poses: vehicle -> (x, y, theta);
-    observable: the source is in the graph; reason: why not, or "".
-    """
-
-    step: int
-    source: np.ndarray | None
-    source_cov: np.ndarray | None
-    poses: dict[int, tuple[float, float, float]]
-    observable: bool
-    reason: str
-    bearings: int
-    update_ms: float
-    failure: str = ""
 
 
-_Rows = Rows
 
 
-def _no_baseline(n: int) -> str:
-    return f"no baseline: all {n} bearings from one position"
 
 
 class _Rows:
@@ -224,249 +116,13 @@ class _Rows:
         return self._a[:self._n]
 
 
-class BearingLog:
-    """Every accepted bearing, stored compactly as rows (vehicle, pose index, azimuth,
-    body?, sigma): 40 bytes a bearing instead of a Python object, so a service taking
-    thousands of bearings a second for hours keeps a bounded per-bearing cost. Indexing
-    and iteration give :class:`BearingRecord` objects built on demand."""
-
-    def __init__(self) -> None:
-        self._rows: _Rows | None = None
-
-    def append(self, rec: BearingRecord) -> None:
-        row = (rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if rec.frame == "body" else 0.0, rec.sigma)
-        if self._rows is None:
-            self._rows = _Rows(np.array(row, dtype=float))
-        else:
-            self._rows.append(row)
-
-    @property
-    def array(self) -> np.ndarray:
-        """(K, 5) rows: vehicle, pose index, azimuth (rad), 1.0 if body frame, sigma (rad)."""
-        return self._rows.array if self._rows is not None else np.zeros((0, 5))
-
-    def __len__(self) -> int:
-        return 0 if self._rows is None else len(self._rows)
-
-    @staticmethod
-    def _record(row) -> BearingRecord:
-        return BearingRecord(int(row[0]), int(row[1]), float(row[2]), "body" if row[3] > 0 else "world", float(row[4]))
-
-    def __getitem__(self, k):
-        if isinstance(k, slice):
-            return [self._record(r) for r in self.array[k]]
-        return self._record(self.array[k])
-
-    def __iter__(self):
-        return (self._record(r) for r in self.array)
 
 
-class _VehicleTrack:
-    def __init__(self, start: np.ndarray) -> None:
-        self.start = np.array(start, dtype=float)   # the pose given to add_vehicle
-        self.poses = _Rows(start)       # latest estimate of each pose (x, y, theta)
-        self.steps: list[tuple[np.ndarray, float]] = []  # (displacement, heading) per step
-
-    @property
-    def last(self) -> int:
-        return len(self.poses) - 1
 
 
-class _EstimatorBase:
-    """Records shared by both estimators: vehicles, odometry, bearings; input checks."""
-
-    def __init__(self, config: EstimatorConfig | None = None) -> None:
-        self.config = config or EstimatorConfig()
-        self.tracks: dict[int, _VehicleTrack] = {}
-        self.bearings = BearingLog()
-        self.step = 0
-        self._update_marks: list[int] = []     # number of bearings at each update()
-        self._ba_pos: np.ndarray | None = None  # bearing_arrays cache
-        self._ba_m: np.ndarray | None = None
-        self._ba_n = 0
-
-    # -- input ---------------------------------------------------------------------------
-    def add_vehicle(self, vehicle: int, start_pose) -> None:
-        """Register ``vehicle`` at ``start_pose = (x, y, theta)`` (m, m, rad; world frame)."""
-        if not isinstance(vehicle, int) or isinstance(vehicle, bool) or not 0 <= vehicle < 2**20:
-            raise InputError(f"vehicle id must be an integer in [0, 2^20), got {vehicle!r}")
-        if vehicle in self.tracks:
-            raise InputError(f"vehicle {vehicle} is already registered")
-        p = np.asarray(start_pose, dtype=float).reshape(-1)
-        if p.shape == (2,):
-            p = np.r_[p, 0.0]
-        xy = check_point(p[:2], "start position")
-        th = check_angle(p[2], "start heading")
-        self.tracks[vehicle] = _VehicleTrack(np.r_[xy, th])
-        self._on_vehicle(vehicle)
-
-    def _track(self, vehicle: int) -> _VehicleTrack:
-        try:
-            return self.tracks[vehicle]
-        except KeyError:
-            raise InputError(f"unknown vehicle {vehicle!r}; add_vehicle() it first") from None
-
-    def add_odometry(self, vehicle: int, displacement, heading: float | None = None) -> int:
-        """One motion step of ``vehicle``: world-frame ``displacement`` (m) and heading after it.
-
-        ``heading`` defaults to the direction of the displacement (eq. 11). Returns the new
-        pose index. A zero-length or non-finite step raises InputError.
-        """
-        tr = self._track(vehicle)
-        d = check_point(displacement, "displacement")
-        r = float(np.hypot(*d))
-        if r < 1e-9:
-            raise InputError(f"zero-length step for vehicle {vehicle}: {r:.3g} m")
-        h = math.atan2(d[1], d[0]) if heading is None else check_angle(heading, "heading")
-        tr.steps.append((d, h))
-        prev = tr.poses[-1]
-        tr.poses.append(np.r_[prev[:2] + d, h])
-        self._on_odometry(vehicle, tr.last, d, h)
-        return tr.last
-
-    def add_bearing(self, vehicle: int, azimuth: float, *, frame: str = "world", sigma: float | None = None,
-                    pose_index: int | None = None) -> BearingRecord:
-        """A bearing (rad) taken at pose ``pose_index`` (default: latest) of ``vehicle``.
-
-        ``frame``: "world" (azimuth from +x toward +y) or "body" (from the robot's heading).
-        A bearing identical to one already at that pose is refused as a duplicate.
-        """
-        tr = self._track(vehicle)
-        a = check_angle(azimuth, "azimuth")
-        if frame not in ("world", "body"):
-            raise InputError(f"bearing frame must be 'world' or 'body', got {frame!r}")
-        s = self.config.bearing_std if sigma is None else float(sigma)
-        if not (math.isfinite(s) and 0.0 < s < math.pi):
-            raise InputError(f"bearing sigma must be in (0, pi) rad, got {sigma!r}")
-        k = tr.last if pose_index is None else pose_index
-        if not isinstance(k, int) or not 0 <= k <= tr.last:
-            raise InputError(f"pose index {pose_index!r} out of range for vehicle {vehicle} (0..{tr.last})")
-        rec = BearingRecord(vehicle, k, a, frame, s)
-        recent = self.bearings.array[-64:]
-        body = 1.0 if frame == "body" else 0.0
-        if np.any((recent[:, 0] == vehicle) & (recent[:, 1] == k) & (recent[:, 2] == a) & (recent[:, 3] == body)):
-            raise InputError(f"duplicate bearing {a:.6f} rad at pose {k} of vehicle {vehicle}")
-        self._on_bearing(rec)
-        self.bearings.append(rec)
-        return rec
-
-    # -- helpers -------------------------------------------------------------------------
-    def world_azimuth(self, rec: BearingRecord) -> float:
-        if rec.frame == "world":
-            return rec.azimuth
-        return wrap_angle(rec.azimuth + self.tracks[rec.vehicle].poses[rec.pose_index][2])
-
-    def bearing_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (K, 2) of every bearing (latest pose estimates) and world azimuths (K,).
-
-        Cached: only bearings appended in the last ``lag`` updates can sit on a pose the
-        smoother still moves, so only those are re-gathered (vectorised); the rest keep
-        their final values. O(lag) per call after the first.
-        """
-        n = len(self.bearings)
-        if n == 0:
-            return np.zeros((0, 2)), np.zeros(0)
-        lag = getattr(self.config, "lag", 10)
-        marks = self._update_marks
-        fresh_from = marks[-lag - 1] if len(marks) > lag else 0
-        start = min(fresh_from, self._ba_n)
-        if self._ba_pos is None or len(self._ba_pos) < n:
-            cap = max(64, n + int(GROWTH * n))
-            pos, m = np.empty((cap, 2)), np.empty(cap)
-            if self._ba_pos is not None:
-                pos[:self._ba_n], m[:self._ba_n] = self._ba_pos[:self._ba_n], self._ba_m[:self._ba_n]
-            self._ba_pos, self._ba_m = pos, m
-        rows = self.bearings.array[start:n]
-        az, body = rows[:, 2], rows[:, 3] > 0
-        poses = self._poses_at(start, n)
-        w = np.where(body, az + poses[:, 2], az)
-        self._ba_pos[start:n] = poses[:, :2]
-        self._ba_m[start:n] = np.pi - np.mod(np.pi - w, 2.0 * np.pi)
-        self._ba_n = n
-        return self._ba_pos[:n].copy(), self._ba_m[:n].copy()
-
-    def pose(self, vehicle: int) -> np.ndarray:
-        """Latest pose estimate (x, y, theta) of ``vehicle``."""
-        return self._track(vehicle).poses[-1].copy()
-
-    def observability(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:
-        """Pseudo-linear estimate, its first-order covariance, and "" or why it is not usable.
-
-        O(K); while no pose was added, the answer is reused until the bearings grow by
-        more than 10 % (bearings from the same poses add no baseline), so a goniometer
-        streaming at a standstill does not cost O(K) per update; and while every bearing
-        is from one position, only the new ones are checked (a stationary goniometer
-        never builds O(K) temporaries).
-        """
-        key = (sum(len(tr.poses) for tr in self.tracks.values()), len(self.bearings))
-        cached = getattr(self, "_obs_cache", None)
-        if cached is not None and cached[0][0] == key[0]:
-            if cached[2] is not None and self._from_position(cached[0][1], cached[2]):
-                # still all from one place: O(new bearings), no O(K) temporaries
-                result = (None, None, _no_baseline(key[1]))
-                self._obs_cache = (key, result, cached[2])
-                return result
-            if cached[2] is None and key[1] <= 1.1 * cached[0][1] + 1:
-                return cached[1]
-        result = self._observability()
-        one = None
-        if result[2].startswith("no baseline") and len(self.bearings):
-            one = self._poses_at(0, 1)[0, :2]
-        self._obs_cache = (key, result, one)
-        return result
-
-    def _poses_at(self, start: int, stop: int) -> np.ndarray:
-        """Latest pose estimates (stop - start, 3) of bearings start..stop-1 (vectorised)."""
-        rows = self.bearings.array[start:stop]
-        veh, idx = rows[:, 0].astype(int), rows[:, 1].astype(int)
-        out = np.empty((len(rows), 3))
-        for v, tr in self.tracks.items():
-            mask = veh == v
-            if mask.any():
-                out[mask] = tr.poses.array[idx[mask]]
-        return out
-
-    def _from_position(self, start: int, where: np.ndarray) -> bool:
-        """True if every bearing from ``start`` on was taken at ``where`` (1 nm)."""
-        for lo in range(start, len(self.bearings), 65536):   # bounded temporaries
-            u = self._poses_at(lo, min(lo + 65536, len(self.bearings)))
-            if np.max(np.hypot(u[:, 0] - where[0], u[:, 1] - where[1])) >= 1e-9:
-                return False
-        return True
-
-    def _observability(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:
-        u, m = self.bearing_arrays()
-        if len(m) < 2:
-            return None, None, f"need two bearings, have {len(m)}"
-        if np.max(np.linalg.norm(u - u[0], axis=1)) < 1e-9:
-            return None, None, _no_baseline(len(m))
-        spread = angular_spread(m)
-        if spread < self.config.min_spread:
-            return None, None, (f"bearing spread {math.degrees(spread):.2f} deg < "
-                                f"{math.degrees(self.config.min_spread):.2f} deg")
-        try:
-            x = pseudo_linear_estimate(u, m)
-        except ObservabilityError as exc:
-            return None, None, str(exc)
-        ahead = np.sum((x - u) * np.stack([np.cos(m), np.sin(m)], axis=1), axis=1) > 0
-        if ahead.mean() < 0.5:
-            return x, None, "estimate lies behind the bearings"
-        sigmas = self.bearings.array[:, 4]
-        cov = uncertainty_covariance(x, u, m, self.config.motion, float(np.sqrt(np.mean(sigmas**2))))
-        rng = float(np.linalg.norm(x - u[-1]))
-        rel = math.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0)) / max(rng, 1e-12)
-        if not math.isfinite(rel) or rel > self.config.entry_rel_range_std:
-            return x, cov, (f"range not yet resolved: std/range {rel:.2f} > "
-                            f"{self.config.entry_rel_range_std:.2f}")
-        return x, cov, ""
-
-    # -- hooks ---------------------------------------------------------------------------
-    def _on_vehicle(self, vehicle: int) -> None: ...
-    def _on_odometry(self, vehicle: int, index: int, d: np.ndarray, heading: float) -> None: ...
-    def _on_bearing(self, rec: BearingRecord) -> None: ...
 
 
-class PseudoLinearEstimator(_EstimatorBase):
+class PseudoLinearEstimator(EstimatorBase):
     """The paper's implicit regression (eq. 12) on dead-reckoned positions.
 
     The estimate is the pseudo-linear least-squares solution, its covariance the
@@ -503,7 +159,7 @@ class PseudoLinearEstimator(_EstimatorBase):
         return j
 
 
-class GraphEstimator(_EstimatorBase):
+class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
     """iSAM2 fixed-lag factor graph of robot poses and the source.
 
     Window: poses younger than ``lag`` updates are variables of an
@@ -588,60 +244,8 @@ class GraphEstimator(_EstimatorBase):
             return azimuth_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma, noise)
         return body_bearing_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma, noise)
 
-    def _gate_joint(self, vehicle: int, index: int) -> np.ndarray | None:
-        """(4, 4) covariance of (u_index, s): the latest committed pose's joint marginal (one
-        per vehicle and update) plus the commanded steps since, or None."""
-        tr = self.tracks[vehicle]
-        cached = self._gate_covs.get(vehicle)
-        if cached is None:
-            j = tr.last
-            while j > 0 and pose_key(vehicle, j) not in self._pose_tick:
-                j -= 1
-            if pose_key(vehicle, j) not in self._pose_tick:
-                return None
-            try:
-                full = self._smoother.getISAM2().jointMarginalCovariance(
-                    gtsam.KeyVector([pose_key(vehicle, j), SOURCE_KEY])).fullMatrix()
-            except RuntimeError:
-                return None
-            th = tr.poses[j][2]
-            c, sn = math.cos(th), math.sin(th)
-            t = np.zeros((4, 5))
-            t[:2, :2] = [[c, -sn], [sn, c]]
-            t[2:, 3:] = np.eye(2)
-            cached = (j, t @ full @ t.T)
-            self._gate_covs[vehicle] = cached
-        j, joint = cached
-        if index < j:
-            return None
-        joint = joint.copy()
-        for d, _h in tr.steps[j:index]:
-            joint[:2, :2] += self.config.motion.step_covariance(math.atan2(d[1], d[0]), float(np.hypot(*d)))
-        return joint
 
-    def _is_outlier(self, rec: BearingRecord) -> bool:
-        """The gate: |predicted residual| > outlier_gate x its predicted std."""
-        if self.config.outlier_gate <= 0 or self._source is None:
-            return False
-        pose = self.tracks[rec.vehicle].poses[rec.pose_index]
-        m = self.world_azimuth(rec)
-        e = wrap_angle(math.atan2(self._source[1] - pose[1], self._source[0] - pose[0]) - m)
-        g = azimuth_gradient(self._source, pose[:2])
-        var = rec.sigma**2 + (self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0)
-        joint = self._gate_joint(rec.vehicle, rec.pose_index)
-        if joint is not None:
-            h = np.r_[-g, g]
-            var += float(h @ joint @ h)
-        else:
-            var += float(g @ self._source_cov @ g)
-        return abs(e) > self.config.outlier_gate * math.sqrt(var)
 
-    def _count_outlier(self, index: int) -> None:
-        if index in self._outlier_set:    # re-gated after a rollback: counted once
-            return
-        self._outlier_set.add(index)
-        self.outliers += 1
-        self.outlier_indices.append(index)
 
     def _on_bearing(self, rec: BearingRecord) -> None:
         if not self._entered:
@@ -757,63 +361,6 @@ class GraphEstimator(_EstimatorBase):
             reason = failure
         return self._snapshot(reason, failure, 1e3 * (time.perf_counter() - t0))
 
-    def _entry_test(self) -> tuple[np.ndarray | None, np.ndarray | None, str, tuple]:
-        """(estimate, cov, reason, outlier indices) of the source before it enters.
-
-        The pseudo-linear checks (two bearings, a baseline, angular spread) first; then the
-        source-only maximum likelihood from range hypotheses (:func:`solve_source`, poses at
-        dead reckoning, the configured robust loss), whose fixed-pose covariance must have
-        std/range below ``entry_rel_range_std``: the pseudo-linear estimate's short-range
-        bias cannot pass it. Re-run only when the bearings have grown by
-        ``resolve_growth`` (amortised O(1) a bearing); otherwise the last answer stands.
-        """
-        x, cov, reason = self.observability()
-        if reason and not (reason.startswith("range not yet resolved") or reason.startswith("estimate lies behind")):
-            self._entry_try = None
-            return x, cov, reason, ()
-        n = len(self.bearings)
-        if self._entry_try is not None and n - self._entry_mark < max(1.0, self.config.resolve_growth * self._entry_mark):
-            t = self._entry_try
-            return t[1], t[2], t[3] or "awaiting more bearings", ()
-        self._entry_mark = n
-        u, m = self.bearing_arrays()
-        rows = self.bearings.array
-        sig = np.sqrt(rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, self.config.odometry_heading_std**2, 0.0))
-        c = self.config
-        try:
-            starts = tuple(p for p in (x, self._entry_try[1] if self._entry_try else None) if p is not None)
-            sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=starts, refine=2)
-        except ObservabilityError as exc:
-            self._entry_try = (n, x, cov, str(exc))
-            return x, cov, str(exc), ()
-        gated = np.abs(sol.z) > c.outlier_gate if c.outlier_gate > 0 else np.zeros(n, dtype=bool)
-        keep = ~gated
-        d = sol.source - u[keep]
-        ahead = np.sum(d * np.stack([np.cos(m[keep]), np.sin(m[keep])], axis=1), axis=1) > 0
-        try:
-            cov_ml = np.linalg.inv(sol.info)
-        except np.linalg.LinAlgError:
-            cov_ml = None
-        rng = float(np.linalg.norm(sol.source - u[-1]))
-        lam = np.linalg.eigvalsh(cov_ml)[-1] if cov_ml is not None else math.inf
-        rel = math.sqrt(lam) / max(rng, 1e-12) if lam >= 0 else math.inf
-        if keep.sum() < MIN_ENTRY_BEARINGS:
-            why = f"need {MIN_ENTRY_BEARINGS} bearings that agree to enter the source, have {int(keep.sum())}"
-        elif ahead.mean() < 0.5:
-            why = "estimate lies behind the bearings"
-        elif not (math.isfinite(rel) and rel <= c.entry_rel_range_std):
-            why = f"range not yet resolved: std/range {rel:.2f} > {c.entry_rel_range_std:.2f}"
-        else:
-            # the range must be bounded on both sides: chi^2 at (1 +- entry_rel_range_std)
-            # times the range (from the latest position) at least ENTRY_CHI2 above the optimum
-            f = (1.0 + 2.0 * c.entry_rel_range_std, 1.0 / (1.0 + 2.0 * c.entry_rel_range_std))
-            prof = range_profile(u[keep], m[keep], sig[keep], u[-1], sol.source, f, c.robust_loss, c.robust_k)
-            rise = float(np.min(prof) - source_chi2(sol.source, u[keep], m[keep], sig[keep], c.robust_loss,
-                                                    c.robust_k))
-            why = "" if rise >= ENTRY_CHI2 else (f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} "
-                                                 f"at x{f[0]:.2f} / x{f[1]:.2f} of the range")
-        self._entry_try = (n, sol.source, cov_ml, why)
-        return sol.source, cov_ml, why, tuple(int(i) for i in np.flatnonzero(gated))
 
     def _commit(self, entering: bool, initial: np.ndarray | None, gated: tuple = ()) -> None:
         graph = gtsam.NonlinearFactorGraph()
@@ -926,171 +473,9 @@ class GraphEstimator(_EstimatorBase):
             return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
         return np.concatenate(parts_u), np.concatenate(parts_m), np.concatenate(parts_s)
 
-    def _check_stuck(self) -> None:
-        """Re-solve the source from range hypotheses (poses held at their estimates) each
-        time the bearings in the graph have grown by ``resolve_growth``; when that lowers
-        their chi^2 by more than ``resolve_chi2``, rebuild the smoother there. Amortised
-        O(1) a bearing; a rebuild is O(window + archive)."""
-        c = self.config
-        n = self.archived_bearings + sum(len(v) for v in self._window.values())
-        if n - self._check_mark < max(1.0, c.resolve_growth * self._check_mark):
-            return
-        self._check_mark = n
-        self._refresh_estimates(full=True)
-        u, m, sig = self._graph_bearings()
-        if len(m) < 2:
-            return
-        try:
-            sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=(self._source,))
-        except ObservabilityError:
-            return
-        now = float(source_chi2(self._source, u, m, sig, c.robust_loss, c.robust_k))
-        if now - sol.chi2 > c.resolve_chi2:
-            log.info("source re-solved: chi2 %.1f -> %.1f; rebuilding the smoother", now, sol.chi2)
-            self._rebuild(sol.source)
-            self.resolves += 1
 
-    def _window_prior(self, vehicle: int, index: int) -> gtsam.PriorFactorPose2:
-        """Prior on pose ``index`` equal to what the marginalised older poses leave on it:
-        start prior plus the odometry up to it (dead reckoning, random-walk covariance
-        ``S = Sigma_start + sum_i Q_i``; heading from its own step). Exact in the world-frame
-        translation, since archived bearings do not touch the poses."""
-        c = self.config
-        tr = self.tracks[vehicle]
-        start = tr.start
-        cov = np.zeros((3, 3))
-        cov[:2, :2] = np.eye(2) * c.start_position_std**2
-        pose = start.copy()
-        if index > 0:
-            d = np.array([st[0] for st in tr.steps[:index]], dtype=float)
-            pose[:2] = start[:2] + d.sum(axis=0)
-            pose[2] = tr.steps[index - 1][1]
-            q = c.motion.step_covariance(np.arctan2(d[:, 1], d[:, 0]), np.hypot(d[:, 0], d[:, 1]))
-            cov[:2, :2] += q.sum(axis=0)
-            cov[2, 2] = c.odometry_heading_std**2
-        else:
-            cov[2, 2] = c.start_heading_std**2
-        cth, sth = math.cos(pose[2]), math.sin(pose[2])
-        r = np.array([[cth, -sth], [sth, cth]])
-        cov[:2, :2] = r.T @ cov[:2, :2] @ r          # Pose2 tangent is body-frame
-        cov[:2, :2] += np.eye(2) * 1e-18
-        return gtsam.PriorFactorPose2(pose_key(vehicle, index), gtsam.Pose2(*pose),
-                                      gtsam.noiseModel.Gaussian.Covariance(cov))
 
-    def _rebuild(self, source: np.ndarray) -> None:
-        """A new smoother holding the same information at ``source``: per vehicle the prior
-        of :meth:`_window_prior` on its oldest window pose, the window's odometry and
-        bearings, and the archive as one linear chunk at ``source``. Window poses keep
-        their insertion ticks, so they leave the window when they would have."""
-        c = self.config
-        smoother = self._new_smoother()
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        stamps: dict[int, float] = {}
-        tags: list[tuple] = []
-        for v, tr in self.tracks.items():
-            idx = [k for k in range(tr.last + 1) if pose_key(v, k) in self._pose_tick]
-            if not idx:
-                continue
-            first = idx[0]
-            graph.add(self._window_prior(v, first))
-            tags.append(("prior",))
-            for k in range(first, tr.last + 1):
-                key = pose_key(v, k)
-                values.insert(key, gtsam.Pose2(*tr.poses[k]))
-                stamps[key] = self._pose_tick.get(key, self._tick)
-                if k > first:
-                    d, h = tr.steps[k - 1]
-                    graph.add(odometry_factor(pose_key(v, k - 1), key, d, h, c.motion, c.odometry_heading_std))
-                    tags.append(("odometry",))
-        values.insert(SOURCE_KEY, np.asarray(source, dtype=float))
-        stamps[SOURCE_KEY] = self._tick
-        if self._source_prior is not None and c.source_prior_scale > 0:
-            graph.add(gtsam.PriorFactorPoint2(SOURCE_KEY, self._source_prior[0],
-                                              gtsam.noiseModel.Isotropic.Sigma(2, self._source_prior[1])))
-            tags.append(("source-prior",))
-        for key, entries in self._window.items():
-            for rec, _idx in entries:
-                graph.add(self._bearing_factor(rec))
-                tags.append(("bearing", rec))
-        s0 = np.asarray(source, dtype=float)
-        for v, f in self._archive_factors(s0, values):
-            graph.add(f)
-            tags.append(("chunk", v))
-        try:
-            smoother.update(graph, values, stamps)
-            indices = list(smoother.getISAM2Result().getNewFactorsIndices())
-        except RuntimeError as exc:
-            log.warning("rebuild at the re-solved source failed (%s); keeping the incremental solution",
-                        str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
-            return
-        self._smoother = smoother
-        self._chunks = {}
-        window: dict[int, list] = {}
-        for tag, i in zip(tags, indices):
-            if tag[0] == "bearing":
-                rec = tag[1]
-                window.setdefault(pose_key(rec.vehicle, rec.pose_index), []).append((rec, i))
-            elif tag[0] == "chunk":
-                self._chunks[tag[1]] = i
-        self._window = window
-        self._refresh_estimates(full=True)
-        self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
-        self._source_cov = np.asarray(self._smoother.marginalCovariance(SOURCE_KEY), dtype=float).copy()
-        self._gate_covs = {}
 
-    def _rollback(self) -> None:
-        """Rebuild a working smoother from the records after GTSAM refused an update.
-
-        Window poses are re-added from their estimates (on each vehicle's oldest window
-        pose the exact marginal of the older chain, :meth:`_window_prior`, then the
-        odometry); every bearing is kept in the records (nothing accepted is lost) and goes
-        back to the pending list with the source out of the graph, so they re-enter
-        through the entry test, the gate's earlier verdicts forgotten.
-        """
-        c = self.config
-        self._smoother = self._new_smoother()
-        self._pending, self._values = [], gtsam.Values()
-        self._window, self._pose_tick = {}, {}
-        self._archives = {v: BearingArchive() for v in self.tracks}
-        self._chunks = {}
-        self._pending_on = {}
-        self._entered = False
-        self._source = self._source_cov = None
-        self._pending_from = 0
-        self._outlier_set, self.outlier_indices, self.outliers = set(), [], 0
-        self._gate_recent.clear()
-        self._entry_try, self._entry_mark, self._check_mark = None, 0, 0
-        self._source_prior = None
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        lo = max(0, int(self.config.lag) - 2)
-        for v, tr in self.tracks.items():
-            first = max(0, tr.last - lo)
-            key = pose_key(v, first)
-            graph.add(self._window_prior(v, first))
-            values.insert(key, gtsam.Pose2(*tr.poses[first]))
-            for k in range(first + 1, tr.last + 1):
-                d, h = tr.steps[k - 1]
-                graph.add(odometry_factor(pose_key(v, k - 1), pose_key(v, k), d, h, c.motion,
-                                          c.odometry_heading_std))
-                values.insert(pose_key(v, k), gtsam.Pose2(*tr.poses[k]))
-        stamps = {k: self._tick for k in values.keys()}
-        try:
-            self._smoother.update(graph, values, stamps)
-        except RuntimeError as exc:  # the odometry alone is ill-posed: keep only the latest poses
-            log.warning("rebuilding the window failed (%s); restarting from each vehicle's latest pose",
-                        str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
-            self._smoother = self._new_smoother()
-            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-            for v, tr in self.tracks.items():
-                key = pose_key(v, tr.last)
-                graph.add(self._window_prior(v, tr.last))
-                values.insert(key, gtsam.Pose2(*tr.poses[tr.last]))
-            stamps = {k: self._tick for k in values.keys()}
-            self._smoother.update(graph, values, stamps)
-        for k in values.keys():
-            self._pose_tick[k] = self._tick
-        self._refresh_estimates(full=True)
 
     def _refresh_estimates(self, full: bool = False) -> None:
         """Copy pose estimates out of iSAM2: each vehicle's latest pose every update, and

@@ -88,6 +88,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
 
     def diagnostics(self) -> Diagnostics:
         counters = dict(self.counters)
+        for name in ("outliers", "restarts", "resolves"):   # the graph estimator's own counts
+            if getattr(self.est, name, 0):
+                counters[f"estimator.{name}"] = int(getattr(self.est, name))
         for source in self.counter_sources:
             counters.update(source())
         return Diagnostics(counters=counters, last_rejections=list(self.rejections))

@@ -1,0 +1,318 @@
+"""The graph estimator's entry, gate and recovery (a part of GraphEstimator).
+
+- entry: the source-only maximum likelihood from range hypotheses and its range-profile
+  test (:meth:`GraphEstimatorRecovery._entry_test`);
+- the gate on a new bearing's predicted residual (outliers counted, never in the graph);
+- recovery: a re-solve when the incremental solution is stuck far from the optimum, and
+  the rebuild of a working smoother from the records after GTSAM refused an update or the
+  gate locked the estimate out.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import gtsam
+import numpy as np
+
+from robustloc.errors import ObservabilityError
+from robustloc.graphs.archive import BearingArchive
+from robustloc.graphs.batch import range_profile, solve_source, source_chi2
+from robustloc.graphs.factors import odometry_factor
+from robustloc.graphs.keys import SOURCE_KEY, pose_key
+from robustloc.graphs.models import azimuth_gradient, wrap_angle
+from robustloc.graphs.records import BearingRecord
+
+log = logging.getLogger(__name__)
+
+#: the source enters when the range profile's chi^2 rises by this much at
+#: (1 +- entry_rel_range_std) times the maximum-likelihood range (about 2 sigma each side)
+ENTRY_CHI2 = 4.0
+
+#: fewest bearings (after the gate) the source enters with: at least 3 degrees of freedom
+#: left in its fit, so one early bearing cannot place it alone
+MIN_ENTRY_BEARINGS = 5
+
+
+class GraphEstimatorRecovery:
+    """Entry, gate and recovery of :class:`~robustloc.graphs.estimator.GraphEstimator` (its state)."""
+
+    def _gate_joint(self, vehicle: int, index: int) -> np.ndarray | None:
+        """(4, 4) covariance of (u_index, s): the latest committed pose's joint marginal (one
+        per vehicle and update) plus the commanded steps since, or None."""
+        tr = self.tracks[vehicle]
+        cached = self._gate_covs.get(vehicle)
+        if cached is None:
+            j = tr.last
+            while j > 0 and pose_key(vehicle, j) not in self._pose_tick:
+                j -= 1
+            if pose_key(vehicle, j) not in self._pose_tick:
+                return None
+            try:
+                full = self._smoother.getISAM2().jointMarginalCovariance(
+                    gtsam.KeyVector([pose_key(vehicle, j), SOURCE_KEY])).fullMatrix()
+            except RuntimeError:
+                return None
+            th = tr.poses[j][2]
+            c, sn = math.cos(th), math.sin(th)
+            t = np.zeros((4, 5))
+            t[:2, :2] = [[c, -sn], [sn, c]]
+            t[2:, 3:] = np.eye(2)
+            cached = (j, t @ full @ t.T)
+            self._gate_covs[vehicle] = cached
+        j, joint = cached
+        if index < j:
+            return None
+        joint = joint.copy()
+        for d, _h in tr.steps[j:index]:
+            joint[:2, :2] += self.config.motion.step_covariance(math.atan2(d[1], d[0]), float(np.hypot(*d)))
+        return joint
+
+    def _is_outlier(self, rec: BearingRecord) -> bool:
+        """The gate: |predicted residual| > outlier_gate x its predicted std."""
+        if self.config.outlier_gate <= 0 or self._source is None:
+            return False
+        pose = self.tracks[rec.vehicle].poses[rec.pose_index]
+        m = self.world_azimuth(rec)
+        e = wrap_angle(math.atan2(self._source[1] - pose[1], self._source[0] - pose[0]) - m)
+        g = azimuth_gradient(self._source, pose[:2])
+        var = rec.sigma**2 + (self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0)
+        joint = self._gate_joint(rec.vehicle, rec.pose_index)
+        if joint is not None:
+            h = np.r_[-g, g]
+            var += float(h @ joint @ h)
+        else:
+            var += float(g @ self._source_cov @ g)
+        return abs(e) > self.config.outlier_gate * math.sqrt(var)
+
+    def _count_outlier(self, index: int) -> None:
+        if index in self._outlier_set:    # re-gated after a rollback: counted once
+            return
+        self._outlier_set.add(index)
+        self.outliers += 1
+        self.outlier_indices.append(index)
+
+    def _entry_test(self) -> tuple[np.ndarray | None, np.ndarray | None, str, tuple]:
+        """(estimate, cov, reason, outlier indices) of the source before it enters.
+
+        The pseudo-linear checks (two bearings, a baseline, angular spread) first; then the
+        source-only maximum likelihood from range hypotheses (:func:`solve_source`, poses at
+        dead reckoning, the configured robust loss), whose fixed-pose covariance must have
+        std/range below ``entry_rel_range_std``: the pseudo-linear estimate's short-range
+        bias cannot pass it. Re-run only when the bearings have grown by
+        ``resolve_growth`` (amortised O(1) a bearing); otherwise the last answer stands.
+        """
+        x, cov, reason = self.observability()
+        if reason and not (reason.startswith("range not yet resolved") or reason.startswith("estimate lies behind")):
+            self._entry_try = None
+            return x, cov, reason, ()
+        n = len(self.bearings)
+        if self._entry_try is not None and n - self._entry_mark < max(1.0, self.config.resolve_growth * self._entry_mark):
+            t = self._entry_try
+            return t[1], t[2], t[3] or "awaiting more bearings", ()
+        self._entry_mark = n
+        u, m = self.bearing_arrays()
+        rows = self.bearings.array
+        sig = np.sqrt(rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, self.config.odometry_heading_std**2, 0.0))
+        c = self.config
+        try:
+            starts = tuple(p for p in (x, self._entry_try[1] if self._entry_try else None) if p is not None)
+            sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=starts, refine=2)
+        except ObservabilityError as exc:
+            self._entry_try = (n, x, cov, str(exc))
+            return x, cov, str(exc), ()
+        gated = np.abs(sol.z) > c.outlier_gate if c.outlier_gate > 0 else np.zeros(n, dtype=bool)
+        keep = ~gated
+        d = sol.source - u[keep]
+        ahead = np.sum(d * np.stack([np.cos(m[keep]), np.sin(m[keep])], axis=1), axis=1) > 0
+        try:
+            cov_ml = np.linalg.inv(sol.info)
+        except np.linalg.LinAlgError:
+            cov_ml = None
+        rng = float(np.linalg.norm(sol.source - u[-1]))
+        lam = np.linalg.eigvalsh(cov_ml)[-1] if cov_ml is not None else math.inf
+        rel = math.sqrt(lam) / max(rng, 1e-12) if lam >= 0 else math.inf
+        if keep.sum() < MIN_ENTRY_BEARINGS:
+            why = f"need {MIN_ENTRY_BEARINGS} bearings that agree to enter the source, have {int(keep.sum())}"
+        elif ahead.mean() < 0.5:
+            why = "estimate lies behind the bearings"
+        elif not (math.isfinite(rel) and rel <= c.entry_rel_range_std):
+            why = f"range not yet resolved: std/range {rel:.2f} > {c.entry_rel_range_std:.2f}"
+        else:
+            # the range must be bounded on both sides: chi^2 at (1 +- entry_rel_range_std)
+            # times the range (from the latest position) at least ENTRY_CHI2 above the optimum
+            f = (1.0 + 2.0 * c.entry_rel_range_std, 1.0 / (1.0 + 2.0 * c.entry_rel_range_std))
+            prof = range_profile(u[keep], m[keep], sig[keep], u[-1], sol.source, f, c.robust_loss, c.robust_k)
+            rise = float(np.min(prof) - source_chi2(sol.source, u[keep], m[keep], sig[keep], c.robust_loss,
+                                                    c.robust_k))
+            why = "" if rise >= ENTRY_CHI2 else (f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} "
+                                                 f"at x{f[0]:.2f} / x{f[1]:.2f} of the range")
+        self._entry_try = (n, sol.source, cov_ml, why)
+        return sol.source, cov_ml, why, tuple(int(i) for i in np.flatnonzero(gated))
+
+    def _check_stuck(self) -> None:
+        """Re-solve the source from range hypotheses (poses held at their estimates) each
+        time the bearings in the graph have grown by ``resolve_growth``; when that lowers
+        their chi^2 by more than ``resolve_chi2``, rebuild the smoother there. Amortised
+        O(1) a bearing; a rebuild is O(window + archive)."""
+        c = self.config
+        n = self.archived_bearings + sum(len(v) for v in self._window.values())
+        if n - self._check_mark < max(1.0, c.resolve_growth * self._check_mark):
+            return
+        self._check_mark = n
+        self._refresh_estimates(full=True)
+        u, m, sig = self._graph_bearings()
+        if len(m) < 2:
+            return
+        try:
+            sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=(self._source,))
+        except ObservabilityError:
+            return
+        now = float(source_chi2(self._source, u, m, sig, c.robust_loss, c.robust_k))
+        if now - sol.chi2 > c.resolve_chi2:
+            log.info("source re-solved: chi2 %.1f -> %.1f; rebuilding the smoother", now, sol.chi2)
+            self._rebuild(sol.source)
+            self.resolves += 1
+
+    def _window_prior(self, vehicle: int, index: int) -> gtsam.PriorFactorPose2:
+        """Prior on pose ``index`` equal to what the marginalised older poses leave on it:
+        start prior plus the odometry up to it (dead reckoning, random-walk covariance
+        ``S = Sigma_start + sum_i Q_i``; heading from its own step). Exact in the world-frame
+        translation, since archived bearings do not touch the poses."""
+        c = self.config
+        tr = self.tracks[vehicle]
+        start = tr.start
+        cov = np.zeros((3, 3))
+        cov[:2, :2] = np.eye(2) * c.start_position_std**2
+        pose = start.copy()
+        if index > 0:
+            d = np.array([st[0] for st in tr.steps[:index]], dtype=float)
+            pose[:2] = start[:2] + d.sum(axis=0)
+            pose[2] = tr.steps[index - 1][1]
+            q = c.motion.step_covariance(np.arctan2(d[:, 1], d[:, 0]), np.hypot(d[:, 0], d[:, 1]))
+            cov[:2, :2] += q.sum(axis=0)
+            cov[2, 2] = c.odometry_heading_std**2
+        else:
+            cov[2, 2] = c.start_heading_std**2
+        cth, sth = math.cos(pose[2]), math.sin(pose[2])
+        r = np.array([[cth, -sth], [sth, cth]])
+        cov[:2, :2] = r.T @ cov[:2, :2] @ r          # Pose2 tangent is body-frame
+        cov[:2, :2] += np.eye(2) * 1e-18
+        return gtsam.PriorFactorPose2(pose_key(vehicle, index), gtsam.Pose2(*pose),
+                                      gtsam.noiseModel.Gaussian.Covariance(cov))
+
+    def _rebuild(self, source: np.ndarray) -> None:
+        """A new smoother holding the same information at ``source``: per vehicle the prior
+        of :meth:`_window_prior` on its oldest window pose, the window's odometry and
+        bearings, and the archive as one linear chunk at ``source``. Window poses keep
+        their insertion ticks, so they leave the window when they would have."""
+        c = self.config
+        smoother = self._new_smoother()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        stamps: dict[int, float] = {}
+        tags: list[tuple] = []
+        for v, tr in self.tracks.items():
+            idx = [k for k in range(tr.last + 1) if pose_key(v, k) in self._pose_tick]
+            if not idx:
+                continue
+            first = idx[0]
+            graph.add(self._window_prior(v, first))
+            tags.append(("prior",))
+            for k in range(first, tr.last + 1):
+                key = pose_key(v, k)
+                values.insert(key, gtsam.Pose2(*tr.poses[k]))
+                stamps[key] = self._pose_tick.get(key, self._tick)
+                if k > first:
+                    d, h = tr.steps[k - 1]
+                    graph.add(odometry_factor(pose_key(v, k - 1), key, d, h, c.motion, c.odometry_heading_std))
+                    tags.append(("odometry",))
+        values.insert(SOURCE_KEY, np.asarray(source, dtype=float))
+        stamps[SOURCE_KEY] = self._tick
+        if self._source_prior is not None and c.source_prior_scale > 0:
+            graph.add(gtsam.PriorFactorPoint2(SOURCE_KEY, self._source_prior[0],
+                                              gtsam.noiseModel.Isotropic.Sigma(2, self._source_prior[1])))
+            tags.append(("source-prior",))
+        for key, entries in self._window.items():
+            for rec, _idx in entries:
+                graph.add(self._bearing_factor(rec))
+                tags.append(("bearing", rec))
+        s0 = np.asarray(source, dtype=float)
+        for v, f in self._archive_factors(s0, values):
+            graph.add(f)
+            tags.append(("chunk", v))
+        try:
+            smoother.update(graph, values, stamps)
+            indices = list(smoother.getISAM2Result().getNewFactorsIndices())
+        except RuntimeError as exc:
+            log.warning("rebuild at the re-solved source failed (%s); keeping the incremental solution",
+                        str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            return
+        self._smoother = smoother
+        self._chunks = {}
+        window: dict[int, list] = {}
+        for tag, i in zip(tags, indices):
+            if tag[0] == "bearing":
+                rec = tag[1]
+                window.setdefault(pose_key(rec.vehicle, rec.pose_index), []).append((rec, i))
+            elif tag[0] == "chunk":
+                self._chunks[tag[1]] = i
+        self._window = window
+        self._refresh_estimates(full=True)
+        self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
+        self._source_cov = np.asarray(self._smoother.marginalCovariance(SOURCE_KEY), dtype=float).copy()
+        self._gate_covs = {}
+
+    def _rollback(self) -> None:
+        """Rebuild a working smoother from the records after GTSAM refused an update.
+
+        Window poses are re-added from their estimates (on each vehicle's oldest window
+        pose the exact marginal of the older chain, :meth:`_window_prior`, then the
+        odometry); every bearing is kept in the records (nothing accepted is lost) and goes
+        back to the pending list with the source out of the graph, so they re-enter
+        through the entry test, the gate's earlier verdicts forgotten.
+        """
+        c = self.config
+        self._smoother = self._new_smoother()
+        self._pending, self._values = [], gtsam.Values()
+        self._window, self._pose_tick = {}, {}
+        self._archives = {v: BearingArchive() for v in self.tracks}
+        self._chunks = {}
+        self._pending_on = {}
+        self._entered = False
+        self._source = self._source_cov = None
+        self._pending_from = 0
+        self._outlier_set, self.outlier_indices, self.outliers = set(), [], 0
+        self._gate_recent.clear()
+        self._entry_try, self._entry_mark, self._check_mark = None, 0, 0
+        self._source_prior = None
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        lo = max(0, int(self.config.lag) - 2)
+        for v, tr in self.tracks.items():
+            first = max(0, tr.last - lo)
+            key = pose_key(v, first)
+            graph.add(self._window_prior(v, first))
+            values.insert(key, gtsam.Pose2(*tr.poses[first]))
+            for k in range(first + 1, tr.last + 1):
+                d, h = tr.steps[k - 1]
+                graph.add(odometry_factor(pose_key(v, k - 1), pose_key(v, k), d, h, c.motion,
+                                          c.odometry_heading_std))
+                values.insert(pose_key(v, k), gtsam.Pose2(*tr.poses[k]))
+        stamps = {k: self._tick for k in values.keys()}
+        try:
+            self._smoother.update(graph, values, stamps)
+        except RuntimeError as exc:  # the odometry alone is ill-posed: keep only the latest poses
+            log.warning("rebuilding the window failed (%s); restarting from each vehicle's latest pose",
+                        str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            self._smoother = self._new_smoother()
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            for v, tr in self.tracks.items():
+                key = pose_key(v, tr.last)
+                graph.add(self._window_prior(v, tr.last))
+                values.insert(key, gtsam.Pose2(*tr.poses[tr.last]))
+            stamps = {k: self._tick for k in values.keys()}
+            self._smoother.update(graph, values, stamps)
+        for k in values.keys():
+            self._pose_tick[k] = self._tick
+        self._refresh_estimates(full=True)

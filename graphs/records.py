@@ -1,0 +1,384 @@
+"""What the estimators share: their configuration, records and input checks.
+
+:class:`EstimatorConfig` (noise model and policy), the records of what was accepted
+(:class:`BearingRecord`, :class:`BearingLog`, each vehicle's track of poses and steps),
+the :class:`EstimateSnapshot` an update returns, and :class:`EstimatorBase`: vehicles,
+odometry and bearings in, validated (InputError, nothing changed), the bearing arrays and
+the pseudo-linear observability test both estimators of :mod:`robustloc.graphs.estimator`
+build on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from robustloc.errors import InputError, ObservabilityError
+from robustloc.graphs.archive import GROWTH, Rows
+from robustloc.graphs.criteria import angular_spread, pseudo_linear_estimate, uncertainty_covariance
+from robustloc.graphs.factors import ROBUST_LOSSES
+from robustloc.graphs.models import MotionNoise, check_angle, check_point, wrap_angle
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Noise model and policy of an estimator.
+
+    bearing_std: default bearing std, rad (bound/sqrt(3) for a uniform error).
+    motion: motion-noise model of one step (eq. 11).
+    heading_std: std of the heading measured after each step, rad (default: motion's).
+    start_position_std / start_heading_std: prior on each vehicle's first pose (m, rad).
+    lag: fixed-lag window, in updates; poses older than this are marginalised.
+    entry_rel_range_std: the source enters the graph when the source-only maximum
+        likelihood's largest std / range is below this and its range profile rises by
+        ENTRY_CHI2 at (1 +- 2 x this) times its range.
+    min_spread: minimum angular spread of the bearing lines before entry, rad.
+    relinearize_threshold: iSAM2 relinearisation threshold.
+    source_prior_scale: when the source enters, a diffuse Gaussian prior centred on the
+        pseudo-linear initial estimate with std ``source_prior_scale x`` its range is added
+        (0 disables it). It keeps the system determinate while the range is still weakly
+        observed (Gauss-Newton otherwise runs the source off to infinity); its pull on a
+        converged estimate is negligible (information 1/(10 rho)^2 against the bearings').
+    optimizer: iSAM2 step, "gauss-newton" (default: the entry check hands it a
+        well-conditioned start) or "dogleg" (trust region; evaluates the nonlinear error of
+        the whole window each update, several times slower in Python factors).
+    robust_loss: M-estimator on every bearing factor, "huber" (default), "cauchy" or
+        "none" (Gaussian); ``robust_k`` its threshold in sigmas of the bearing.
+    outlier_gate: a bearing whose predicted residual exceeds this many standard deviations
+        of its prediction (bearing noise plus the pose's and source's uncertainty) is an
+        outlier: counted in ``GraphEstimator.outliers``, kept in ``bearings``, never put in
+        the graph (0 disables the gate).
+    resolve_chi2: when the bearings have grown by ``resolve_growth`` (relative) since the
+        last check, the source is re-solved from range hypotheses with the poses held at
+        their estimates; if that lowers the bearings' chi^2 by more than this, the
+        smoother is rebuilt at the re-solved source (the incremental solution was stuck).
+    """
+
+    bearing_std: float = math.radians(10.0) / math.sqrt(3.0)
+    motion: MotionNoise = field(default_factory=MotionNoise)
+    heading_std: float | None = None
+    start_position_std: float = 1e-6
+    start_heading_std: float = math.radians(1.0)
+    lag: int = 10
+    entry_rel_range_std: float = 0.5
+    min_spread: float = math.radians(2.0)
+    relinearize_threshold: float = 1e-3
+    optimizer: str = "gauss-newton"
+    source_prior_scale: float = 10.0
+    robust_loss: str = "huber"
+    robust_k: float = 3.0
+    outlier_gate: float = 5.0
+    resolve_chi2: float = 4.0
+    resolve_growth: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("bearing_std", "start_position_std", "start_heading_std", "entry_rel_range_std",
+                     "relinearize_threshold"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"EstimatorConfig.{name} must be a finite positive number, got {v!r}")
+        if self.heading_std is not None and not (math.isfinite(self.heading_std) and self.heading_std > 0):
+            raise InputError(f"EstimatorConfig.heading_std must be positive, got {self.heading_std!r}")
+        if not (isinstance(self.lag, int) and self.lag >= 2):
+            raise InputError(f"EstimatorConfig.lag must be an integer >= 2, got {self.lag!r}")
+        if not (math.isfinite(self.source_prior_scale) and self.source_prior_scale >= 0):
+            raise InputError(f"EstimatorConfig.source_prior_scale must be >= 0, got {self.source_prior_scale!r}")
+        if self.optimizer not in ("gauss-newton", "dogleg"):
+            raise InputError(f"EstimatorConfig.optimizer must be 'gauss-newton' or 'dogleg', got {self.optimizer!r}")
+        if self.robust_loss not in ROBUST_LOSSES:
+            raise InputError(f"EstimatorConfig.robust_loss must be one of {', '.join(ROBUST_LOSSES)}, "
+                             f"got {self.robust_loss!r}")
+        for name in ("robust_k", "resolve_chi2", "resolve_growth"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"EstimatorConfig.{name} must be a finite positive number, got {v!r}")
+        if not (isinstance(self.outlier_gate, (int, float)) and math.isfinite(self.outlier_gate)
+                and self.outlier_gate >= 0):
+            raise InputError(f"EstimatorConfig.outlier_gate must be >= 0 (0: off), got {self.outlier_gate!r}")
+        if not (math.isfinite(self.min_spread) and 0 <= self.min_spread < math.pi):
+            raise InputError(f"EstimatorConfig.min_spread must be in [0, pi), got {self.min_spread!r}")
+
+    @property
+    def odometry_heading_std(self) -> float:
+        return self.heading_std if self.heading_std is not None else max(self.motion.heading_std, 1e-6)
+
+
+@dataclass(frozen=True, slots=True)
+class BearingRecord:
+    """One accepted bearing: ``azimuth`` in its ``frame``; ``world_azimuth`` at acceptance."""
+
+    vehicle: int
+    pose_index: int
+    azimuth: float
+    frame: str
+    sigma: float
+
+
+@dataclass(frozen=True)
+class EstimateSnapshot:
+    """What an update produced. Source fields are None before any estimate exists.
+
+    source: (2,) m, world; source_cov: (2, 2) m^2; poses: vehicle -> (x, y, theta);
+    observable: the source is in the graph; reason: why not, or "".
+    """
+
+    step: int
+    source: np.ndarray | None
+    source_cov: np.ndarray | None
+    poses: dict[int, tuple[float, float, float]]
+    observable: bool
+    reason: str
+    bearings: int
+    update_ms: float
+    failure: str = ""
+
+
+_Rows = Rows
+
+
+def _no_baseline(n: int) -> str:
+    return f"no baseline: all {n} bearings from one position"
+
+
+class BearingLog:
+    """Every accepted bearing, stored compactly as rows (vehicle, pose index, azimuth,
+    body?, sigma): 40 bytes a bearing instead of a Python object, so a service taking
+    thousands of bearings a second for hours keeps a bounded per-bearing cost. Indexing
+    and iteration give :class:`BearingRecord` objects built on demand."""
+
+    def __init__(self) -> None:
+        self._rows: _Rows | None = None
+
+    def append(self, rec: BearingRecord) -> None:
+        row = (rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if rec.frame == "body" else 0.0, rec.sigma)
+        if self._rows is None:
+            self._rows = _Rows(np.array(row, dtype=float))
+        else:
+            self._rows.append(row)
+
+    @property
+    def array(self) -> np.ndarray:
+        """(K, 5) rows: vehicle, pose index, azimuth (rad), 1.0 if body frame, sigma (rad)."""
+        return self._rows.array if self._rows is not None else np.zeros((0, 5))
+
+    def __len__(self) -> int:
+        return 0 if self._rows is None else len(self._rows)
+
+    @staticmethod
+    def _record(row) -> BearingRecord:
+        return BearingRecord(int(row[0]), int(row[1]), float(row[2]), "body" if row[3] > 0 else "world", float(row[4]))
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self._record(r) for r in self.array[k]]
+        return self._record(self.array[k])
+
+    def __iter__(self):
+        return (self._record(r) for r in self.array)
+
+
+class VehicleTrack:
+    def __init__(self, start: np.ndarray) -> None:
+        self.start = np.array(start, dtype=float)   # the pose given to add_vehicle
+        self.poses = _Rows(start)       # latest estimate of each pose (x, y, theta)
+        self.steps: list[tuple[np.ndarray, float]] = []  # (displacement, heading) per step
+
+    @property
+    def last(self) -> int:
+        return len(self.poses) - 1
+
+
+class EstimatorBase:
+    """Records shared by both estimators: vehicles, odometry, bearings; input checks."""
+
+    def __init__(self, config: EstimatorConfig | None = None) -> None:
+        self.config = config or EstimatorConfig()
+        self.tracks: dict[int, VehicleTrack] = {}
+        self.bearings = BearingLog()
+        self.step = 0
+        self._update_marks: list[int] = []     # number of bearings at each update()
+        self._ba_pos: np.ndarray | None = None  # bearing_arrays cache
+        self._ba_m: np.ndarray | None = None
+        self._ba_n = 0
+
+    # -- input ---------------------------------------------------------------------------
+    def add_vehicle(self, vehicle: int, start_pose) -> None:
+        """Register ``vehicle`` at ``start_pose = (x, y, theta)`` (m, m, rad; world frame)."""
+        if not isinstance(vehicle, int) or isinstance(vehicle, bool) or not 0 <= vehicle < 2**20:
+            raise InputError(f"vehicle id must be an integer in [0, 2^20), got {vehicle!r}")
+        if vehicle in self.tracks:
+            raise InputError(f"vehicle {vehicle} is already registered")
+        p = np.asarray(start_pose, dtype=float).reshape(-1)
+        if p.shape == (2,):
+            p = np.r_[p, 0.0]
+        xy = check_point(p[:2], "start position")
+        th = check_angle(p[2], "start heading")
+        self.tracks[vehicle] = VehicleTrack(np.r_[xy, th])
+        self._on_vehicle(vehicle)
+
+    def _track(self, vehicle: int) -> VehicleTrack:
+        try:
+            return self.tracks[vehicle]
+        except KeyError:
+            raise InputError(f"unknown vehicle {vehicle!r}; add_vehicle() it first") from None
+
+    def add_odometry(self, vehicle: int, displacement, heading: float | None = None) -> int:
+        """One motion step of ``vehicle``: world-frame ``displacement`` (m) and heading after it.
+
+        ``heading`` defaults to the direction of the displacement (eq. 11). Returns the new
+        pose index. A zero-length or non-finite step raises InputError.
+        """
+        tr = self._track(vehicle)
+        d = check_point(displacement, "displacement")
+        r = float(np.hypot(*d))
+        if r < 1e-9:
+            raise InputError(f"zero-length step for vehicle {vehicle}: {r:.3g} m")
+        h = math.atan2(d[1], d[0]) if heading is None else check_angle(heading, "heading")
+        tr.steps.append((d, h))
+        prev = tr.poses[-1]
+        tr.poses.append(np.r_[prev[:2] + d, h])
+        self._on_odometry(vehicle, tr.last, d, h)
+        return tr.last
+
+    def add_bearing(self, vehicle: int, azimuth: float, *, frame: str = "world", sigma: float | None = None,
+                    pose_index: int | None = None) -> BearingRecord:
+        """A bearing (rad) taken at pose ``pose_index`` (default: latest) of ``vehicle``.
+
+        ``frame``: "world" (azimuth from +x toward +y) or "body" (from the robot's heading).
+        A bearing identical to one already at that pose is refused as a duplicate.
+        """
+        tr = self._track(vehicle)
+        a = check_angle(azimuth, "azimuth")
+        if frame not in ("world", "body"):
+            raise InputError(f"bearing frame must be 'world' or 'body', got {frame!r}")
+        s = self.config.bearing_std if sigma is None else float(sigma)
+        if not (math.isfinite(s) and 0.0 < s < math.pi):
+            raise InputError(f"bearing sigma must be in (0, pi) rad, got {sigma!r}")
+        k = tr.last if pose_index is None else pose_index
+        if not isinstance(k, int) or not 0 <= k <= tr.last:
+            raise InputError(f"pose index {pose_index!r} out of range for vehicle {vehicle} (0..{tr.last})")
+        rec = BearingRecord(vehicle, k, a, frame, s)
+        recent = self.bearings.array[-64:]
+        body = 1.0 if frame == "body" else 0.0
+        if np.any((recent[:, 0] == vehicle) & (recent[:, 1] == k) & (recent[:, 2] == a) & (recent[:, 3] == body)):
+            raise InputError(f"duplicate bearing {a:.6f} rad at pose {k} of vehicle {vehicle}")
+        self._on_bearing(rec)
+        self.bearings.append(rec)
+        return rec
+
+    # -- helpers -------------------------------------------------------------------------
+    def world_azimuth(self, rec: BearingRecord) -> float:
+        if rec.frame == "world":
+            return rec.azimuth
+        return wrap_angle(rec.azimuth + self.tracks[rec.vehicle].poses[rec.pose_index][2])
+
+    def bearing_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (K, 2) of every bearing (latest pose estimates) and world azimuths (K,).
+
+        Cached: only bearings appended in the last ``lag`` updates can sit on a pose the
+        smoother still moves, so only those are re-gathered (vectorised); the rest keep
+        their final values. O(lag) per call after the first.
+        """
+        n = len(self.bearings)
+        if n == 0:
+            return np.zeros((0, 2)), np.zeros(0)
+        lag = getattr(self.config, "lag", 10)
+        marks = self._update_marks
+        fresh_from = marks[-lag - 1] if len(marks) > lag else 0
+        start = min(fresh_from, self._ba_n)
+        if self._ba_pos is None or len(self._ba_pos) < n:
+            cap = max(64, n + int(GROWTH * n))
+            pos, m = np.empty((cap, 2)), np.empty(cap)
+            if self._ba_pos is not None:
+                pos[:self._ba_n], m[:self._ba_n] = self._ba_pos[:self._ba_n], self._ba_m[:self._ba_n]
+            self._ba_pos, self._ba_m = pos, m
+        rows = self.bearings.array[start:n]
+        az, body = rows[:, 2], rows[:, 3] > 0
+        poses = self._poses_at(start, n)
+        w = np.where(body, az + poses[:, 2], az)
+        self._ba_pos[start:n] = poses[:, :2]
+        self._ba_m[start:n] = np.pi - np.mod(np.pi - w, 2.0 * np.pi)
+        self._ba_n = n
+        return self._ba_pos[:n].copy(), self._ba_m[:n].copy()
+
+    def pose(self, vehicle: int) -> np.ndarray:
+        """Latest pose estimate (x, y, theta) of ``vehicle``."""
+        return self._track(vehicle).poses[-1].copy()
+
+    def observability(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+        """Pseudo-linear estimate, its first-order covariance, and "" or why it is not usable.
+
+        O(K); while no pose was added, the answer is reused until the bearings grow by
+        more than 10 % (bearings from the same poses add no baseline), so a goniometer
+        streaming at a standstill does not cost O(K) per update; and while every bearing
+        is from one position, only the new ones are checked (a stationary goniometer
+        never builds O(K) temporaries).
+        """
+        key = (sum(len(tr.poses) for tr in self.tracks.values()), len(self.bearings))
+        cached = getattr(self, "_obs_cache", None)
+        if cached is not None and cached[0][0] == key[0]:
+            if cached[2] is not None and self._from_position(cached[0][1], cached[2]):
+                # still all from one place: O(new bearings), no O(K) temporaries
+                result = (None, None, _no_baseline(key[1]))
+                self._obs_cache = (key, result, cached[2])
+                return result
+            if cached[2] is None and key[1] <= 1.1 * cached[0][1] + 1:
+                return cached[1]
+        result = self._observability()
+        one = None
+        if result[2].startswith("no baseline") and len(self.bearings):
+            one = self._poses_at(0, 1)[0, :2]
+        self._obs_cache = (key, result, one)
+        return result
+
+    def _poses_at(self, start: int, stop: int) -> np.ndarray:
+        """Latest pose estimates (stop - start, 3) of bearings start..stop-1 (vectorised)."""
+        rows = self.bearings.array[start:stop]
+        veh, idx = rows[:, 0].astype(int), rows[:, 1].astype(int)
+        out = np.empty((len(rows), 3))
+        for v, tr in self.tracks.items():
+            mask = veh == v
+            if mask.any():
+                out[mask] = tr.poses.array[idx[mask]]
+        return out
+
+    def _from_position(self, start: int, where: np.ndarray) -> bool:
+        """True if every bearing from ``start`` on was taken at ``where`` (1 nm)."""
+        for lo in range(start, len(self.bearings), 65536):   # bounded temporaries
+            u = self._poses_at(lo, min(lo + 65536, len(self.bearings)))
+            if np.max(np.hypot(u[:, 0] - where[0], u[:, 1] - where[1])) >= 1e-9:
+                return False
+        return True
+
+    def _observability(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+        u, m = self.bearing_arrays()
+        if len(m) < 2:
+            return None, None, f"need two bearings, have {len(m)}"
+        if np.max(np.linalg.norm(u - u[0], axis=1)) < 1e-9:
+            return None, None, _no_baseline(len(m))
+        spread = angular_spread(m)
+        if spread < self.config.min_spread:
+            return None, None, (f"bearing spread {math.degrees(spread):.2f} deg < "
+                                f"{math.degrees(self.config.min_spread):.2f} deg")
+        try:
+            x = pseudo_linear_estimate(u, m)
+        except ObservabilityError as exc:
+            return None, None, str(exc)
+        ahead = np.sum((x - u) * np.stack([np.cos(m), np.sin(m)], axis=1), axis=1) > 0
+        if ahead.mean() < 0.5:
+            return x, None, "estimate lies behind the bearings"
+        sigmas = self.bearings.array[:, 4]
+        cov = uncertainty_covariance(x, u, m, self.config.motion, float(np.sqrt(np.mean(sigmas**2))))
+        rng = float(np.linalg.norm(x - u[-1]))
+        rel = math.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0)) / max(rng, 1e-12)
+        if not math.isfinite(rel) or rel > self.config.entry_rel_range_std:
+            return x, cov, (f"range not yet resolved: std/range {rel:.2f} > "
+                            f"{self.config.entry_rel_range_std:.2f}")
+        return x, cov, ""
+
+    # -- hooks ---------------------------------------------------------------------------
+    def _on_vehicle(self, vehicle: int) -> None: ...
+    def _on_odometry(self, vehicle: int, index: int, d: np.ndarray, heading: float) -> None: ...
+    def _on_bearing(self, rec: BearingRecord) -> None: ...
