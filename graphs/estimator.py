@@ -289,9 +289,12 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
                 out[v] = i
         return out
 
-    def _archive_factors(self, source: np.ndarray, values: gtsam.Values | None = None) -> list[tuple[int, object]]:
-        """(vehicle, factor) of every non-empty archive at ``source`` and its anchor's
-        current estimate (from ``values`` when the anchor is new, else the smoother)."""
+    def _archive_factors(self, source: np.ndarray, values: gtsam.Values | None = None,
+                         force: bool = False) -> list[tuple[int, object]]:
+        """(vehicle, factor) of every non-empty archive whose factor must be (re)built, at
+        ``source`` and its anchor's current estimate (from ``values`` when the anchor is
+        new, else the smoother). Without ``force``, an archive whose factor still holds
+        (:meth:`BearingArchive.factor`) is left out: its factor stays in the graph."""
         out = []
         anchors = self._anchors()
         for v, arc in self._archives.items():
@@ -306,8 +309,11 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
             else:
                 p = self._smoother.calculateEstimatePose2(key)
             pose = np.array([p.x(), p.y(), p.theta()])
-            out.append((v, arc.factor(self._walks[v], a, pose, source, SOURCE_KEY, key,
-                                      self.config.robust_loss, self.config.robust_k)))
+            f = arc.factor(self._walks[v], a, pose, source, SOURCE_KEY, key, self.config.robust_loss,
+                           self.config.robust_k, source_cov=self._source_cov,
+                           force=force or v not in self._chunks)
+            if f is not None:
+                out.append((v, f))
         return out
 
     def _archive_leaving(self, removals: list[int]) -> bool:
@@ -459,10 +465,10 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         archive's rows (poses fixed, effective sigmas) and the window's at their estimates."""
         parts_u, parts_m, parts_s = [], [], []
         for arc in self._archives.values():
-            if len(arc) and arc.last is not None:
-                parts_u.append(arc.last[0])
-                parts_m.append(arc.last[1])
-                parts_s.append(arc.last[2])
+            u, m, sig = arc.rows_at_frame()
+            parts_u.append(u)
+            parts_m.append(m)
+            parts_s.append(sig)
         recs = [rec for entries in self._window.values() for rec, _idx in entries]
         if recs:
             parts_u.append(np.array([self.tracks[r.vehicle].poses[r.pose_index][:2] for r in recs]))

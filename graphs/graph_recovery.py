@@ -238,7 +238,7 @@ class GraphEstimatorRecovery:
                 graph.add(self._bearing_factor(rec))
                 tags.append(("bearing", rec))
         s0 = np.asarray(source, dtype=float)
-        for v, f in self._archive_factors(s0, values):
+        for v, f in self._archive_factors(s0, values, force=True):
             graph.add(f)
             tags.append(("chunk", v))
         try:
