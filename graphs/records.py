@@ -61,7 +61,7 @@ class EstimatorConfig:
     heading_std: float | None = None
     start_position_std: float = 1e-6
     start_heading_std: float = math.radians(1.0)
-    lag: int = 10
+    lag: int = 5
     entry_rel_range_std: float = 0.5
     min_spread: float = math.radians(2.0)
     relinearize_threshold: float = 1e-3
@@ -284,7 +284,7 @@ class EstimatorBase:
         n = len(self.bearings)
         if n == 0:
             return np.zeros((0, 2)), np.zeros(0)
-        lag = getattr(self.config, "lag", 10)
+        lag = self.config.lag
         marks = self._update_marks
         fresh_from = marks[-lag - 1] if len(marks) > lag else 0
         start = min(fresh_from, self._ba_n)

@@ -30,6 +30,7 @@ from typing import Any
 
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.mission import MissionModel
+from robustloc.graphs.records import EstimatorConfig
 from robustloc.graphs.policy import canonical_rule_name, parse_rule
 from robustloc.scenario_files import load_mission
 
@@ -66,7 +67,7 @@ class ServiceConfig:
     guard: bool = True                      # TrapGuard on uncertainty/posterior/lookahead rules
     step: float = 0.0                       # m per step; 0 = the scenario's step
     estimator: str = "graph"                # "graph" (iSAM2) or "implicit" (pseudo-linear)
-    lag: int = 5                            # fixed-lag window of the graph, updates (graphs default: 10)
+    lag: int = EstimatorConfig.lag          # fixed-lag window of the graph, updates (the comparison's too)
     max_steps: int = 120                    # per vehicle; 0 = no step budget
     covariance_budget: float = 0.0          # m; stop when sqrt(lambda_max(Sigma_s)) <= this; 0 = off
     arrival_tolerance: float = 0.0          # m; 0 = 10 % of the step
