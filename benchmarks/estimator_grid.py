@@ -1,11 +1,12 @@
 """Estimator against the batch optimum over a grid of geometries and noise models.
 
     python benchmarks/estimator_grid.py [--runs 100] [--cases far-5x,student-t] [--workers 2]
-                                        [--config robust_loss=huber,lag=10] [--path circle]
+                                        [--config robust_loss=huber,lag=10] [--path circle|RULE]
 
 Each case simulates ``--runs`` seeded runs in-process (no Zenoh): the robot drives a circle
 at the true initial range (constant turn r / rho_0 from perpendicular to the first bearing;
-``--path identification`` plans identification-d on the estimate instead), the truth moves
+``--path RULE`` plans by any rule of :mod:`robustloc.graphs.policy` instead, e.g.
+``identification-d``, ``posterior-d``, ``lookahead-d``, 72 candidates), the truth moves
 with bounded-uniform motion errors, the estimator gets the *commanded* odometry and noisy
 world-frame bearings. After the last step the batch maximum-likelihood optimum
 (:func:`robustloc.graphs.batch.batch_optimum`) is solved on the estimator's own records.
@@ -46,6 +47,7 @@ from robustloc.errors import RobustlocError
 from robustloc.graphs.batch import batch_optimum, marginal_at
 from robustloc.graphs.estimator import EstimatorConfig, GraphEstimator
 from robustloc.graphs.models import BearingNoise, MotionNoise, azimuth, azimuth_gradient, uniform_std, wrap_angle
+from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
 
 PAPER_BOUND = math.radians(10.0)
 
@@ -115,7 +117,8 @@ def bearing_error(case: Case, rng: np.random.Generator) -> float:
 def simulate(case: Case, seed: int, config: EstimatorConfig | None = None, path: str = "circle",
              batch: bool = True) -> dict:
     """One seeded run; per-step errors and NEES, the batch optimum and the bounds at the end."""
-    rng_m, rng_b = (np.random.default_rng(s) for s in np.random.SeedSequence([seed, 7]).spawn(2))
+    rng_m, rng_b, rng_p = (np.random.default_rng(s) for s in np.random.SeedSequence([seed, 7]).spawn(3))
+    rule = None if path == "circle" else parse_rule(path, candidates=72, refine=False)
     src = 1.0 * case.distance * np.array([math.cos(math.radians(case.direction)),
                                           math.sin(math.radians(case.direction))])
     cfg = config or EstimatorConfig()
@@ -131,11 +134,9 @@ def simulate(case: Case, seed: int, config: EstimatorConfig | None = None, path:
     errs, nees, ms = [], [], []
     r = case.r
     for k in range(1, case.n + 1):
-        if path == "identification" and snap.source is not None:
-            from robustloc.graphs.planner import PlannerState, plan_heading
-            pos, az = est.bearing_arrays()
-            st = PlannerState(pos, az, snap.source, est.pose(1)[:2], r, case.motion, case.sigma)
-            alpha = plan_heading(st, "identification-d", candidates=72, refine=False).heading
+        if rule is not None:
+            know = knowledge_from_estimator(est, snap, 1, rule, step=r, motion=case.motion, bearing_std=case.sigma)
+            alpha = next_heading(know, rule, rng_p).heading
         elif k > 1:
             alpha += r / rho0
         rt, at = case.motion.sample(rng_m, alpha, r)
@@ -235,11 +236,19 @@ def main(argv=None) -> None:
     ap.add_argument("--cases", default="", help="comma-separated case names (default: all)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--config", default="", help="EstimatorConfig overrides, k=v,...")
-    ap.add_argument("--path", default="circle", choices=("circle", "identification"))
+    ap.add_argument("--path", default="circle", help="circle (at the true range) or a rule name, e.g. posterior-d")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=0, help="truncate every case at this step (0: the case's own)")
     args = ap.parse_args(argv)
     names = [n for n in args.cases.split(",") if n] or list(CASES)
+    unknown = [n for n in names if n not in CASES]
+    if unknown:
+        ap.error(f"unknown case(s) {', '.join(unknown)}; known: {', '.join(CASES)}")
+    if args.path != "circle":
+        try:
+            parse_rule(args.path)
+        except RobustlocError as exc:
+            ap.error(str(exc))
     cfg = parse_config(args.config)
     with ProcessPoolExecutor(args.workers) as pool:
         for name in names:
@@ -249,6 +258,7 @@ def main(argv=None) -> None:
             line = summarise(case, runs)
             line["seconds"] = round(time.perf_counter() - t0, 1)
             line["config"] = args.config
+            line["path"] = args.path
             print(json.dumps(line), flush=True)
 
 
