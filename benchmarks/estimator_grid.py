@@ -1,10 +1,10 @@
 """Estimator against the batch optimum over a grid of geometries and noise models.
 
     python benchmarks/estimator_grid.py [--runs 100] [--cases far-5x,student-t] [--workers 2]
-                                        [--config robust_loss=huber,lag=10] [--path circle|RULE]
+                                        [--config robust_loss=huber,lag=10] [--path true-circle|RULE]
 
 Each case simulates ``--runs`` seeded runs in-process (no Zenoh): the robot drives a circle
-at the true initial range (constant turn r / rho_0 from perpendicular to the first bearing;
+at the true initial range (``true-circle``: constant turn r / rho_0 from perpendicular to the first bearing;
 ``--path RULE`` plans by any rule of :mod:`robustloc.graphs.policy` instead, e.g.
 ``identification-d``, ``posterior-d``, ``lookahead-d``, 72 candidates), the truth moves
 with bounded-uniform motion errors, the estimator gets the *commanded* odometry and noisy
@@ -114,11 +114,11 @@ def bearing_error(case: Case, rng: np.random.Generator) -> float:
     return case.bearing_noise.sample(rng)
 
 
-def simulate(case: Case, seed: int, config: EstimatorConfig | None = None, path: str = "circle",
+def simulate(case: Case, seed: int, config: EstimatorConfig | None = None, path: str = "true-circle",
              batch: bool = True) -> dict:
     """One seeded run; per-step errors and NEES, the batch optimum and the bounds at the end."""
     rng_m, rng_b, rng_p = (np.random.default_rng(s) for s in np.random.SeedSequence([seed, 7]).spawn(3))
-    rule = None if path == "circle" else parse_rule(path, candidates=72, refine=False)
+    rule = None if path == "true-circle" else parse_rule(path, candidates=72, refine=False)
     src = 1.0 * case.distance * np.array([math.cos(math.radians(case.direction)),
                                           math.sin(math.radians(case.direction))])
     cfg = config or EstimatorConfig()
@@ -236,7 +236,8 @@ def main(argv=None) -> None:
     ap.add_argument("--cases", default="", help="comma-separated case names (default: all)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--config", default="", help="EstimatorConfig overrides, k=v,...")
-    ap.add_argument("--path", default="circle", help="circle (at the true range) or a rule name, e.g. posterior-d")
+    ap.add_argument("--path", default="true-circle",
+                    help="true-circle (a circle at the true range) or a rule name, e.g. posterior-d")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=0, help="truncate every case at this step (0: the case's own)")
     args = ap.parse_args(argv)
@@ -244,7 +245,7 @@ def main(argv=None) -> None:
     unknown = [n for n in names if n not in CASES]
     if unknown:
         ap.error(f"unknown case(s) {', '.join(unknown)}; known: {', '.join(CASES)}")
-    if args.path != "circle":
+    if args.path != "true-circle":
         try:
             parse_rule(args.path)
         except RobustlocError as exc:
