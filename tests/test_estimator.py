@@ -2,6 +2,7 @@
 
 import math
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -292,3 +293,101 @@ def test_idle_vehicle_keeps_its_latest_pose_while_another_moves():
     s = est.update()
     assert s.failure == "" and s.observable
     assert est.joint_covariance(2) is not None
+
+
+def _archive_fixture(n_rows: int, seed: int = 0):
+    """A random walk of 40 steps and an archive of ``n_rows`` bearings on its poses."""
+    from robustloc.graphs.archive import BearingArchive, RandomWalk, floored_step_covariance
+
+    rng = np.random.default_rng(seed)
+    motion = MotionNoise(0.01, math.radians(1.0))
+    walk = RandomWalk((0.0, 0.0), 1e-3)
+    for k in range(40):
+        d = 0.05 * np.array([math.cos(0.1 * k), math.sin(0.1 * k)])
+        walk.add_step(d, floored_step_covariance(motion, d))
+    arc = BearingArchive()
+    for _ in range(n_rows):
+        i = int(rng.integers(0, 41))
+        arc.add(walk, i, azimuth(SOURCE, walk.dr[i]) + rng.normal(0.0, 0.02), 0.02)
+    return walk, arc, rng
+
+
+def _information(factor, source, pose):
+    lin = gtsam.Values()
+    lin.insert(E.SOURCE_KEY, np.asarray(source, dtype=float))
+    lin.insert(E.pose_key(1, 30), gtsam.Pose2(*pose))
+    return factor.linearize(lin).augmentedInformation()
+
+
+def test_archive_rows_folded_in_equal_a_rebuild():
+    """Rows archived while the frame holds are folded into the kept normal equations: the
+    factor equals one built from scratch at the same frame (to rounding), and with nothing
+    new and the estimate within the threshold no factor is emitted at all."""
+    from robustloc.graphs.archive import BearingArchive
+
+    walk, arc, rng = _archive_fixture(200)
+    pose, src, cov = np.array([0.6, 1.1, 0.3]), SOURCE + 0.01, np.eye(2) * 1e-2
+    key = E.pose_key(1, 30)
+    arc.factor(walk, 30, pose, src, E.SOURCE_KEY, key, "huber", 3.0, source_cov=cov, force=True)
+    assert arc.factor(walk, 30, pose, src + 0.01, E.SOURCE_KEY, key, "huber", 3.0, source_cov=cov,
+                      force=False) is None   # 0.1 sigma away, nothing new: the factor stands
+    for _ in range(50):
+        i = int(rng.integers(25, 41))
+        arc.add(walk, i, azimuth(SOURCE, walk.dr[i]) + rng.normal(0.0, 0.02), 0.02)
+    kept = arc.factor(walk, 30, pose, src + 0.01, E.SOURCE_KEY, key, "huber", 3.0, source_cov=cov, force=False)
+    fresh = BearingArchive()
+    fresh.rows = arc.rows
+    built = fresh.factor(walk, 30, pose, src, E.SOURCE_KEY, key, "huber", 3.0, source_cov=cov, force=True)
+    a, b = _information(kept, src, pose), _information(built, src, pose)
+    np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * np.abs(b).max())
+
+
+def test_archive_frame_moves_with_the_anchor_and_the_estimate():
+    """A new anchor, or an estimate more than half a standard deviation from the
+    linearisation point, rebuilds the frame (a factor linearised at the new point)."""
+    walk, arc, _rng = _archive_fixture(100, seed=1)
+    pose, src, cov = np.array([0.6, 1.1, 0.3]), SOURCE.copy(), np.eye(2) * 1e-4   # sigma 0.01
+    key = E.pose_key(1, 30)
+    arc.factor(walk, 30, pose, src, E.SOURCE_KEY, key, source_cov=cov, force=True)
+    assert arc.factor(walk, 30, pose, src + [0.004, 0.0], E.SOURCE_KEY, key, source_cov=cov, force=False) is None
+    moved = arc.factor(walk, 30, pose, src + [0.006, 0.0], E.SOURCE_KEY, key, source_cov=cov, force=False)
+    assert moved is not None and np.allclose(arc._frame.src, src + [0.006, 0.0])
+    anchor = arc.factor(walk, 31, pose, src + [0.006, 0.0], E.SOURCE_KEY, E.pose_key(1, 31), source_cov=cov,
+                        force=False)
+    assert anchor is not None and anchor.keys()[1] == E.pose_key(1, 31)
+
+
+def test_a_streaming_robot_rebuilds_its_archive_once_a_step(monkeypatch):
+    """Three robots each stream 20 bearings a pose, an update after every round: the
+    archive's O(K) frame build runs about once a step per robot (the anchor moves), not
+    once an update, while every bearing is kept."""
+    from robustloc.graphs import archive
+
+    builds = []
+    real = archive._Frame.__init__
+
+    def counting(self, *a, **kw):
+        builds.append(1)
+        real(self, *a, **kw)
+
+    monkeypatch.setattr(archive._Frame, "__init__", counting)
+    est = E.GraphEstimator()
+    rng = np.random.default_rng(5)
+    pos = {v: np.array([0.3 * v, -0.2 * v]) for v in (1, 2, 3)}
+    for v in pos:
+        est.add_vehicle(v, (*pos[v], 0.0))
+    steps, per_pose, updates_after_entry = 40, 20, 0
+    for _ in range(steps):
+        for v in pos:
+            h = rng.uniform(-math.pi, math.pi)
+            d = 0.1 * np.array([math.cos(h), math.sin(h)])
+            pos[v] = pos[v] + d
+            est.add_odometry(v, tuple(d), h)
+        for _ in range(per_pose):
+            for v in pos:
+                est.add_bearing(v, azimuth(SOURCE, pos[v]) + rng.uniform(-BOUND, BOUND))
+            updates_after_entry += est.update().observable
+    assert updates_after_entry > 0.6 * steps * per_pose
+    assert len(builds) <= 3 * steps + 0.25 * updates_after_entry, (len(builds), updates_after_entry)
+    assert est.archived_bearings + sum(len(v) for v in est._window.values()) + est.outliers == len(est.bearings)
+    assert np.linalg.norm(est.source_estimate() - SOURCE) < 0.05
