@@ -503,7 +503,14 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         if self._entered and self._source is not None:
             return EstimateSnapshot(self.step, self._source.copy(), self._source_cov.copy(), poses, True, "",
                                     len(self.bearings), ms, failure)
-        x, cov, why = self.observability()   # before entry: the pseudo-linear estimate, as planned on
+        # before entry: the last source-only maximum likelihood of the entry test when there
+        # is one (poses at dead reckoning; the pseudo-linear estimate is biased short at
+        # long range), else the pseudo-linear estimate; either is what the planner plans on
+        x, cov, why = self.observability()
+        t = self._entry_try
+        if t is not None and t[1] is not None and t[2] is not None and np.all(np.isfinite(t[1])) \
+                and np.all(np.isfinite(t[2])):
+            x, cov = np.asarray(t[1], dtype=float).copy(), np.asarray(t[2], dtype=float).copy()
         return EstimateSnapshot(self.step, x, cov, poses, False, reason or why, len(self.bearings), ms, failure)
 
     # -- queries -------------------------------------------------------------------------
