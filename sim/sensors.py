@@ -18,6 +18,7 @@ is reproducible whatever the wall-clock timing.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,7 +26,7 @@ import numpy as np
 
 from robustloc.bridges.camera import Equirectangular360
 from robustloc.bridges.frames import FrameMeta, encode_frame
-from robustloc.bridges.messages import Bearing
+from robustloc.bridges.messages import MIN_SIGMA, Bearing
 from robustloc.errors import InputError
 from robustloc.graphs.models import BearingNoise, azimuth, wrap_angle
 from robustloc.sim.render import render_frame
@@ -34,34 +35,18 @@ logger = logging.getLogger(__name__)
 
 FRAMES = ("world", "body")
 
-#: rad, floor of the reported sigma when the error bound is 0
-MIN_SIGMA = 1e-9
-
-
 @dataclass(frozen=True)
-class BearingReading:
-    """One goniometer reading.
+class BearingReading(Bearing):
+    """One goniometer reading: the wire's :class:`~robustloc.bridges.messages.Bearing`
+    (validated the same way; ``time`` on the simulated clock of LOCAL_POSITION_NED) plus
+    ``true_azimuth``, the error-free value in the same frame (truth, for evaluation only:
+    it is not in :meth:`to_dict`, so never on the wire)."""
 
-    ``time``: simulated time, s (same clock as LOCAL_POSITION_NED.time_boot_ms / 1000);
-    ``azimuth``: measured bearing, rad, wrapped to (-pi, pi], in ``frame``;
-    ``true_azimuth``: the error-free value in the same frame (truth, evaluation only);
-    ``sigma``: standard deviation of the error model, rad (bound / sqrt(3)).
-    """
+    true_azimuth: float = math.nan
 
-    vehicle: int
-    time: float
-    azimuth: float
-    frame: str
-    sigma: float
-    true_azimuth: float
-    seq: int
-    sensor: str = "goniometer"
-
-    def to_message(self) -> Any:
-        """The wire message (:class:`robustloc.bridges.messages.Bearing`), without the truth."""
-        # the wire demands sigma > 0: an error-free sensor (bound 0) reports a tiny sigma
-        return Bearing(vehicle=self.vehicle, time=self.time, azimuth=self.azimuth, frame=self.frame,
-                       sigma=max(self.sigma, MIN_SIGMA), sensor=self.sensor, seq=self.seq)
+    def to_message(self) -> Bearing:
+        """The wire message, without the truth."""
+        return Bearing.from_dict(self.to_dict())
 
 
 def noise_streams(seed) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
@@ -102,8 +87,9 @@ class Goniometer:
             raise InputError(f"goniometer noise must be a BearingNoise, got {noise!r}")
         truth = self.true_bearing(position, heading)
         err = noise.sample(self._rng)
+        # the wire demands sigma > 0: an error-free sensor (bound 0) reports a tiny sigma
         reading = BearingReading(vehicle=vehicle, time=float(time), azimuth=wrap_angle(truth + err),
-                                 frame=self.frame, sigma=noise.std, true_azimuth=truth,
+                                 frame=self.frame, sigma=max(noise.std, MIN_SIGMA), true_azimuth=truth,
                                  seq=self._seq)
         self._seq += 1
         return reading
