@@ -52,7 +52,7 @@ import gtsam
 import numpy as np
 
 from robustloc.errors import EstimationError, InputError, ObservabilityError
-from robustloc.graphs.archive import GROWTH, BearingArchive, RandomWalk, floored_step_covariance
+from robustloc.graphs.archive import BearingArchive, RandomWalk, floored_step_covariance
 from robustloc.graphs.criteria import uncertainty_covariance
 from robustloc.graphs.factors import azimuth_factor, bearing_noise, body_bearing_factor, odometry_factor
 from robustloc.graphs.graph_recovery import GraphEstimatorRecovery
@@ -75,51 +75,6 @@ MAX_WINDOW_BEARINGS_PER_POSE = 4
 #: estimate is what is wrong: the estimator restarts from its records (re-entry, gate reset)
 LOCKOUT_WINDOW = 10
 LOCKOUT_REFUSED = 5
-
-
-
-
-
-
-
-
-
-
-class _Rows:
-    """A growable (n, width) float array: ``append`` amortised O(1), views by index."""
-
-    def __init__(self, first: np.ndarray) -> None:
-        first = np.asarray(first, dtype=float)
-        self._a = np.empty((16,) + first.shape)
-        self._a[0] = first
-        self._n = 1
-
-    def append(self, row) -> None:
-        if self._n == len(self._a):
-            grown = np.empty((len(self._a) + max(16, int(GROWTH * len(self._a))),) + self._a.shape[1:])
-            grown[:self._n] = self._a
-            self._a = grown
-        self._a[self._n] = row
-        self._n += 1
-
-    def __len__(self) -> int:
-        return self._n
-
-    def __getitem__(self, k):
-        return self.array[k]
-
-    def __setitem__(self, k, value) -> None:
-        self.array[k] = value
-
-    @property
-    def array(self) -> np.ndarray:
-        return self._a[:self._n]
-
-
-
-
-
-
 
 
 class PseudoLinearEstimator(EstimatorBase):
@@ -274,7 +229,8 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
     # -- archive -------------------------------------------------------------------------
     def _archive_record(self, rec: BearingRecord) -> None:
         var = rec.sigma**2 + (self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0)
-        self._archives[rec.vehicle].add(self._walks[rec.vehicle], rec.pose_index, self.world_azimuth(rec), math.sqrt(var))
+        self._archives[rec.vehicle].add(self._walks[rec.vehicle], rec.pose_index, self.world_azimuth(rec),
+                                        math.sqrt(var))
 
     def _anchors(self) -> dict[int, int]:
         """Each vehicle's oldest pose in the window after this update (window keys and

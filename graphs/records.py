@@ -135,9 +135,6 @@ class EstimateSnapshot:
     failure: str = ""
 
 
-_Rows = Rows
-
-
 def _no_baseline(n: int) -> str:
     return f"no baseline: all {n} bearings from one position"
 
@@ -149,12 +146,12 @@ class BearingLog:
     and iteration give :class:`BearingRecord` objects built on demand."""
 
     def __init__(self) -> None:
-        self._rows: _Rows | None = None
+        self._rows: Rows | None = None
 
     def append(self, rec: BearingRecord) -> None:
         row = (rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if rec.frame == "body" else 0.0, rec.sigma)
         if self._rows is None:
-            self._rows = _Rows(np.array(row, dtype=float))
+            self._rows = Rows(np.array(row, dtype=float))
         else:
             self._rows.append(row)
 
@@ -182,7 +179,7 @@ class BearingLog:
 class VehicleTrack:
     def __init__(self, start: np.ndarray) -> None:
         self.start = np.array(start, dtype=float)   # the pose given to add_vehicle
-        self.poses = _Rows(start)       # latest estimate of each pose (x, y, theta)
+        self.poses = Rows(start)       # latest estimate of each pose (x, y, theta)
         self.steps: list[tuple[np.ndarray, float]] = []  # (displacement, heading) per step
 
     @property
