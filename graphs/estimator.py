@@ -159,7 +159,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         self.restarts = 0
         #: smoother rebuilds at a re-solved source (the incremental solution was stuck)
         self.resolves = 0
-        self._entry_try: tuple | None = None      # (bearings, estimate, cov, reason) of the last entry test
+        self._entry_try: tuple | None = None      # (bearings, estimate, cov, reason, bounded) of the last entry test
         self._entry_mark = 0                      # bearings at the last entry test
         self._check_mark = 0                      # in-graph bearings at the last re-solve check
         self._gate_covs: dict[int, tuple[int, np.ndarray]] = {}   # vehicle -> (pose index, joint cov)
@@ -459,13 +459,14 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         if self._entered and self._source is not None:
             return EstimateSnapshot(self.step, self._source.copy(), self._source_cov.copy(), poses, True, "",
                                     len(self.bearings), ms, failure)
-        # before entry: the last source-only maximum likelihood of the entry test when there
-        # is one (poses at dead reckoning; the pseudo-linear estimate is biased short at
-        # long range), else the pseudo-linear estimate; either is what the planner plans on
+        # before entry: the last source-only maximum likelihood of the entry test once its
+        # range is bounded on both sides at 1 sigma (poses at dead reckoning; the
+        # pseudo-linear estimate is biased short at long range), else the pseudo-linear
+        # estimate, which unlike the best of several range hypotheses moves continuously
+        # with the data; either is what the planner plans on
         x, cov, why = self.observability()
         t = self._entry_try
-        if t is not None and t[1] is not None and t[2] is not None and np.all(np.isfinite(t[1])) \
-                and np.all(np.isfinite(t[2])):
+        if t is not None and t[4]:
             x, cov = np.asarray(t[1], dtype=float).copy(), np.asarray(t[2], dtype=float).copy()
         return EstimateSnapshot(self.step, x, cov, poses, False, reason or why, len(self.bearings), ms, failure)
 

@@ -29,6 +29,9 @@ log = logging.getLogger(__name__)
 #: the source enters when the range profile's chi^2 rises by this much at
 #: (1 +- entry_rel_range_std) times the maximum-likelihood range (about 2 sigma each side)
 ENTRY_CHI2 = 4.0
+#: before entry, the maximum likelihood is the estimate reported (and planned on) once the
+#: same profile rises by this much (1 sigma each side); below, the pseudo-linear estimate
+REPORT_CHI2 = 1.0
 
 #: fewest bearings (after the gate) the source enters with: at least 3 degrees of freedom
 #: left in its fit, so one early bearing cannot place it alone
@@ -120,7 +123,7 @@ class GraphEstimatorRecovery:
             starts = tuple(p for p in (x, self._entry_try[1] if self._entry_try else None) if p is not None)
             sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=starts, refine=2)
         except ObservabilityError as exc:
-            self._entry_try = (n, x, cov, str(exc))
+            self._entry_try = (n, x, cov, str(exc), False)
             return x, cov, str(exc), ()
         gated = np.abs(sol.z) > c.outlier_gate if c.outlier_gate > 0 else np.zeros(n, dtype=bool)
         keep = ~gated
@@ -133,6 +136,7 @@ class GraphEstimatorRecovery:
         rng = float(np.linalg.norm(sol.source - u[-1]))
         lam = np.linalg.eigvalsh(cov_ml)[-1] if cov_ml is not None else math.inf
         rel = math.sqrt(lam) / max(rng, 1e-12) if lam >= 0 else math.inf
+        bounded = False   # the range bounded on both sides at 1 sigma (REPORT_CHI2): worth reporting
         if keep.sum() < MIN_ENTRY_BEARINGS:
             why = f"need {MIN_ENTRY_BEARINGS} bearings that agree to enter the source, have {int(keep.sum())}"
         elif ahead.mean() < 0.5:
@@ -146,9 +150,10 @@ class GraphEstimatorRecovery:
             prof = range_profile(u[keep], m[keep], sig[keep], u[-1], sol.source, f, c.robust_loss, c.robust_k)
             rise = float(np.min(prof) - source_chi2(sol.source, u[keep], m[keep], sig[keep], c.robust_loss,
                                                     c.robust_k))
+            bounded = rise >= REPORT_CHI2
             why = "" if rise >= ENTRY_CHI2 else (f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} "
                                                  f"at x{f[0]:.2f} / x{f[1]:.2f} of the range")
-        self._entry_try = (n, sol.source, cov_ml, why)
+        self._entry_try = (n, sol.source, cov_ml, why, bounded)
         return sol.source, cov_ml, why, tuple(int(i) for i in np.flatnonzero(gated))
 
     def _check_stuck(self) -> None:

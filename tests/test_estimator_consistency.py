@@ -198,26 +198,30 @@ def test_far_source_enters_without_short_range_bias():
 
 
 def test_before_entry_the_estimate_is_the_maximum_likelihood_not_the_short_pseudo_linear():
-    """Before the source enters (far source, step 40 of the users' case), what an update
+    """Before the source enters (far source, step 60 of the users' case), what an update
     reports -- and the planner plans on -- is the entry test's source-only maximum
-    likelihood, not the pseudo-linear estimate biased short: over 24 seeded runs its
-    median error is below 0.6x the pseudo-linear one's (measured 2.07 m vs 4.74 m), and
-    it is the closer of the two in at least 17 runs (a sign test, p = 0.03 under no
-    difference)."""
-    case = replace(grid.CASES["far-5x-paper"], steps=40)
+    likelihood once its range is bounded at 1 sigma, not the pseudo-linear estimate biased
+    short. Over 24 seeded runs, where the two differ (13 runs measured) the maximum
+    likelihood is the closer in all but at most one (a sign test, p < 0.002 under no
+    difference), and the median error reported is below 0.6x the pseudo-linear one's
+    (measured 1.44 m vs 4.51 m)."""
+    case = replace(grid.CASES["far-5x-paper"], steps=60)
     src = np.array([0.0, 5.0])
     ml, pl = [], []
     for seed in range(24):
         est = _estimator_after(case, seed)
         snap = est.update()
-        assert not snap.observable
+        if snap.observable:
+            continue
         x_pl, _cov, _why = est.observability()
         assert snap.source is not None and snap.source_cov is not None
         ml.append(np.linalg.norm(snap.source - src))
         pl.append(np.linalg.norm(x_pl - src))
     ml, pl = np.array(ml), np.array(pl)
+    differ = ml != pl
+    assert differ.sum() >= 10, differ.sum()
+    assert (ml[differ] < pl[differ]).sum() >= differ.sum() - 1
     assert np.median(ml) < 0.6 * np.median(pl), (np.median(ml), np.median(pl))
-    assert (ml < pl).sum() >= 17, (ml < pl).sum()
 
 
 @pytest.mark.parametrize("field,value", [("robust_loss", "tukey"), ("robust_k", 0.0), ("outlier_gate", -1.0),
