@@ -117,6 +117,21 @@ def open_session(settings: ZenohSettings | None = None) -> zenoh.Session:
     return session
 
 
+def describe(settings: ZenohSettings) -> str:
+    """Where a session of ``settings`` listens and connects, in one line for an operator:
+    ``peer, listen [tcp/127.0.0.1:7447], connect []`` (a config file's own endpoints,
+    with its path). Says so when nothing outside the process can reach the session."""
+    if settings.config_file is not None:
+        conf = make_config(settings)
+        mode, listen, connect = (conf.get_json(k) for k in ("mode", "listen/endpoints", "connect/endpoints"))
+        return f"{mode}, listen {listen}, connect {connect} (from {settings.config_file})"
+    where = f"{settings.mode}, listen {list(settings.listen)}, connect {list(settings.connect)}"
+    if not settings.listen and not settings.connect and not settings.multicast_scouting:
+        where += (" - nothing outside this process can reach it: give --zenoh-listen or --zenoh-connect "
+                  f"(or a zenoh config file, --zenoh-config / ${ZENOH_CONFIG_ENV})")
+    return where
+
+
 # ---------------------------------------------------------------- CLI helpers
 
 

@@ -8,6 +8,7 @@ import logging
 import math
 import signal
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -20,6 +21,8 @@ from robustloc.service.journal import open_existing
 from robustloc.service.recovery import journaled_estimator_config, replay_events
 
 log = logging.getLogger(__name__)
+
+WAIT_REPORT = 5.0   # s between "waiting for the heartbeat of ..." lines while a vehicle is not heard
 
 
 def add_common(p: argparse.ArgumentParser) -> None:
@@ -85,10 +88,17 @@ def run_serve(args: argparse.Namespace) -> int:
     try:
         with Service(config) as svc:
             print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
-                  f"criterion {config.criterion}, journal {config.journal}", flush=True)
+                  f"criterion {config.criterion}, journal {config.journal}; "
+                  f"zenoh {svc.zenoh_where}", flush=True)
+            next_report = time.monotonic() + WAIT_REPORT
             while not stop.wait(0.2):
                 if svc.error is not None:
                     raise RobustlocError(f"worker died: {svc.error}")
+                if time.monotonic() >= next_report:
+                    next_report = time.monotonic() + WAIT_REPORT
+                    report = svc.waiting_report()
+                    if report:
+                        log.warning("%s", report)
     finally:
         for s, h in old.items():
             signal.signal(s, h)

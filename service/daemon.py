@@ -9,8 +9,11 @@ Threads (STYLE §1: the only module with sessions, threads and an event loop):
 
 Queryables under ``<prefix>/service/``: ``state`` and ``health`` are answered from the
 callback with a snapshot the worker refreshes (no GTSAM); ``config`` and ``mission``
-with a payload are handed to the worker and answered by it. A liveliness token
-``<prefix>/liveliness/service`` announces the service.
+with a payload are handed to the worker and answered by it. Every reply carries its
+queryable's own key, so ``get <prefix>/**`` returns each under its name. ``estimate``,
+``plan`` and ``diagnostics`` are advanced publishers with a cache (a late
+AdvancedSubscriber gets the latest at once) and queryables (a plain get returns the
+latest). A liveliness token ``<prefix>/liveliness/service`` announces the service.
 
 ``Service`` is a context manager; ``stop()`` (also on SIGTERM / Ctrl-C in ``serve``)
 finishes the current update, flushes the journal and closes the session.
@@ -35,11 +38,12 @@ import zenoh.ext
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import SigningConfig, load_key
-from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.bridges.zenoh_session import ZenohSettings, describe, open_session
 from robustloc.errors import RobustlocError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.journal import Journal, JournalError
+from robustloc.service.vehicles import Link
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +55,8 @@ SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are 
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
 MMAP_THRESHOLD = 1 << 20  # bytes: allocations this large always get their own mapping (glibc)
 M_MMAP_THRESHOLD = -3     # mallopt() parameter number (malloc.h)
+#: what the service publishes; each key also answers a get with its latest sample(s)
+PUBLISHED = ("estimate", "plan", "diagnostics")
 
 
 def pin_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
@@ -68,8 +74,13 @@ def pin_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
 
 
 def zenoh_settings(config: ServiceConfig) -> ZenohSettings:
-    return ZenohSettings(mode=config.zenoh_mode, listen=tuple(config.zenoh_listen),
-                         connect=tuple(config.zenoh_connect), config_file=config.zenoh_config or None)
+    """The service's Zenoh settings; with no ``zenoh_config`` file, ``$ZENOH_CONFIG`` names one."""
+    return ZenohSettings.from_env(mode=config.zenoh_mode, listen=tuple(config.zenoh_listen),
+                                  connect=tuple(config.zenoh_connect), config_file=config.zenoh_config or None)
+
+
+def _published_key(prefix: str, topic: str) -> str:
+    return {"estimate": keys.estimate, "plan": keys.plan, "diagnostics": keys.diagnostics}[topic](prefix)
 
 
 class _ZenohOutputs:
@@ -78,6 +89,7 @@ class _ZenohOutputs:
 
     def publish(self, topic: str, payload: bytes) -> None:
         self.svc.publishers[topic].put(payload)
+        self.svc.remember(topic, payload)
 
     def send(self, vehicle: int, msg: Any) -> None:
         self.svc.links[vehicle].send(msg)
@@ -120,12 +132,18 @@ class Service:
         self.error: BaseException | None = None
         self._switch_interval: float | None = None
         self._refreshed = -math.inf
+        #: where the session listens and connects, for an operator (see zenoh_session.describe)
+        self.zenoh_where = "a session opened by the caller"
+        # topic -> {vehicle (plans) or 0: latest payload}, newest last; replaced, never mutated
+        self._latest: dict[str, dict[int, bytes]] = {}
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Service":
         try:
             if self.session is None:
-                self.session = open_session(zenoh_settings(self.config))
+                settings = zenoh_settings(self.config)
+                self.session = open_session(settings)
+                self.zenoh_where = describe(settings)
             p = self.config.prefix
             signing = None
             if self.config.signing_key:
@@ -135,9 +153,8 @@ class Service:
                                    source_component=self.config.component_id, signing=signing, inline=True)
                 link.add_callback(lambda msg, v=v: self._enqueue(("mavlink", v, msg)))
                 self.links[v] = link
-            for topic, key in (("estimate", keys.estimate(p)), ("plan", keys.plan(p)),
-                               ("diagnostics", keys.diagnostics(p))):
-                self.publishers[topic] = self.session.declare_publisher(key)
+            for topic in PUBLISHED:
+                self._declare_published(topic)
             self.core = ServiceCore(self.config, self.journal, _ZenohOutputs(self))
             self.core.counter_sources.append(self._link_counters)
             # history + recovery: bearings the vehicles published while this service was down
@@ -235,6 +252,55 @@ class Service:
             self._stop.wait(0.05)
         return True
 
+    def waiting_for(self) -> list[int]:
+        """Vehicles the service has no live link to (no heartbeat yet, or lost)."""
+        vehicles = self.snapshot().get("vehicles", {})
+        return [v for v, d in vehicles.items() if d.get("link") in (Link.WAITING, Link.LOST)]
+
+    def waiting_report(self) -> str | None:
+        """One line for an operator while a vehicle is not heard from (None when all are):
+        which vehicles, the keys their heartbeat is awaited on, where the session listens
+        and connects, and how many Zenoh peers and routers it has."""
+        waiting = self.waiting_for()
+        if not waiting or self.session is None:
+            return None
+        info = self.session.info
+        p = self.config.prefix
+        return (f"waiting for the heartbeat of vehicle{'s' if len(waiting) > 1 else ''} "
+                f"{', '.join(map(str, waiting))} on {', '.join(keys.mavlink_out(p, v) for v in waiting)}; "
+                f"zenoh {self.zenoh_where}; connected to {len(info.peers_zid())} peer(s), "
+                f"{len(info.routers_zid())} router(s)")
+
+    # -- what the service publishes, and a get of it -------------------------------------
+    def _declare_published(self, topic: str) -> None:
+        """An advanced publisher whose cache hands a late AdvancedSubscriber the latest
+        sample (a plan per vehicle), and a queryable answering a plain get with the same."""
+        key = _published_key(self.config.prefix, topic)
+        depth = len(self.config.vehicles) if topic == "plan" else 1
+        # miss detection without heartbeats: sequence numbers, so the cache works without
+        # Zenoh timestamping
+        self.publishers[topic] = zenoh.ext.declare_advanced_publisher(
+            self.session, key, cache=zenoh.ext.CacheConfig(depth), publisher_detection=True,
+            sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None))
+        self._queryables.append(self.session.declare_queryable(
+            key, lambda q, topic=topic, key=key: self._on_latest(topic, key, q)))
+
+    def remember(self, topic: str, payload: bytes) -> None:
+        """Keep ``payload`` as the latest of ``topic`` (per vehicle for plans)."""
+        slot = json.loads(payload)["vehicle"] if topic == "plan" else 0
+        latest = {k: v for k, v in self._latest.get(topic, {}).items() if k != slot}
+        latest[slot] = payload
+        self._latest[topic] = latest
+
+    def _on_latest(self, topic: str, key: str, query: zenoh.Query) -> None:
+        """The latest sample of ``topic``, under its own key: for plans one reply per
+        vehicle, newest last (``?vehicle=N`` for one); no reply before the first sample."""
+        latest = self._latest.get(topic, {})
+        want = query.parameters.get("vehicle") if topic == "plan" else None
+        for slot, payload in latest.items():
+            if want is None or want == str(slot):
+                query.reply(key, payload)
+
     # -- callbacks (enqueue only) ----------------------------------------------------------
     def _enqueue(self, item: tuple) -> None:
         """Hand an input to the worker. When the queue is full this blocks (up to
@@ -263,7 +329,7 @@ class Service:
                         "config": self._state.get("config", {})}[name]
                 if name == "health":
                     body = dict(body, worker_alive=time.monotonic() - self._alive < WATCHDOG)
-            query.reply(query.key_expr, json.dumps(body).encode())
+            query.reply(keys.service_queryable(self.config.prefix, name), json.dumps(body).encode())
             return
         self._enqueue(("query", name, query, payload))
 
@@ -316,7 +382,7 @@ class Service:
             core.reject(kind, str(exc))
 
     def _answer(self, core: ServiceCore, name: str, query: zenoh.Query, payload: bytes) -> None:
-        query.reply(query.key_expr, json.dumps(core.request(name, payload)).encode())
+        query.reply(keys.service_queryable(self.config.prefix, name), json.dumps(core.request(name, payload)).encode())
         query.drop()   # finalise now: the querier's get() returns at once, not when the object is freed
 
     def _link_counters(self) -> dict[str, int]:

@@ -10,7 +10,7 @@ import threading
 from typing import Any
 
 from robustloc.bridges.signing import SigningConfig
-from robustloc.bridges.zenoh_session import add_zenoh_arguments, open_session, settings_from_args
+from robustloc.bridges.zenoh_session import add_zenoh_arguments, describe, open_session, settings_from_args
 from robustloc.errors import ConfigError
 from robustloc.sim.scenarios import PRESETS, load_scenario
 from robustloc.sim.sitl import LOCKSTEP_TICK_US, SitlConfig, SitlVehicle
@@ -75,9 +75,13 @@ def run(args: argparse.Namespace) -> int:
                         udp=tuple(args.udp), prefix=args.prefix, camera=args.camera, params=tuple(args.param))
     stop = threading.Event()
     with contextlib.ExitStack() as stack:
-        session = None
+        session, where = None, "no zenoh"
         if not args.no_zenoh:
-            session = stack.enter_context(open_session(settings_from_args(args)))
+            settings = settings_from_args(args)
+            session = stack.enter_context(open_session(settings))
+            where = f"zenoh {describe(settings)}"
+        if args.udp:
+            where += f"; MAVLink on {', '.join(args.udp)}"
         signing = None
         if args.signing_key:
             signing = SigningConfig(key_file=args.signing_key, allow_unsigned=frozenset(args.allow_unsigned))
@@ -90,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
                 previous[sig] = signal.signal(sig, lambda *_: stop.set())
         try:
             with vehicle:
-                print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}) running; Ctrl-C to stop", flush=True)
+                print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}) running, prefix {args.prefix}; "
+                      f"{where}; Ctrl-C to stop", flush=True)
                 stop.wait(args.duration)
         finally:
             for sig, handler in previous.items():

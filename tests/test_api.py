@@ -1,0 +1,107 @@
+"""The Zenoh API as any client sees it, over real sessions: each reply under its
+queryable's own key, estimate and plan by get and to a late subscriber, ``serve``
+under ``$ZENOH_CONFIG`` saying what it waits for, ``sim`` saying where it listens."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+
+import zenoh
+import zenoh.ext
+
+from conftest import free_port, wait_until, zenoh_config
+from robustloc.bridges import keys
+from robustloc.bridges.messages import Estimate, Plan
+from robustloc.service.daemon import Service
+from test_service import Mission
+from test_sim_mavproxy import Lines
+
+SERVICE_KEYS = sorted(keys.service_queryable("robustloc", n) for n in keys.SERVICE_QUERYABLES)
+
+
+def replies(session: zenoh.Session, selector: str) -> dict[str, bytes]:
+    return {str(r.ok.key_expr): r.ok.payload.to_bytes() for r in session.get(selector, timeout=5.0) if r.ok}
+
+
+def test_get_returns_each_queryable_under_its_own_key_and_the_latest_estimate_and_plan(tmp_path):
+    m = Mission(tmp_path, steps=4)
+    client = m.pair.b
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            # before any step: the service keys answer, estimate and plan do not (nothing yet)
+            before = replies(client, "robustloc/**")
+            assert sorted(before) == SERVICE_KEYS
+            assert replies(client, keys.estimate("robustloc")) == {}
+            m.start_sims()
+            assert svc.wait(timeout=60), "mission did not complete"
+            assert wait_until(lambda: len(m.estimates) >= 4 and len(m.plans) >= 4, 5)
+            service = replies(client, "robustloc/service/**")
+            everything = replies(client, "robustloc/**")
+            estimate = replies(client, keys.estimate("robustloc"))
+            plan = replies(client, keys.plan("robustloc") + "?vehicle=1")
+            other_vehicle = replies(client, keys.plan("robustloc") + "?vehicle=2")
+            # a late subscriber: an AdvancedSubscriber with history gets the latest at once
+            late: list[bytes] = []
+            got = threading.Event()
+            sub = zenoh.ext.declare_advanced_subscriber(
+                client, keys.estimate("robustloc"), lambda s: (late.append(s.payload.to_bytes()), got.set()),
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
+            assert got.wait(10), "a late advanced subscriber got no estimate"
+            sub.undeclare()
+        m.stop_sims()
+    finally:
+        m.close()
+    assert sorted(service) == SERVICE_KEYS
+    assert json.loads(service[keys.service_queryable("robustloc", "health")])["status"] in ("ok", "degraded")
+    assert json.loads(service[keys.service_queryable("robustloc", "state")])["mission"]["state"] == "completed"
+    assert "criterion" in json.loads(service[keys.service_queryable("robustloc", "config")])
+    assert json.loads(service[keys.service_queryable("robustloc", "mission")])["mission"]["state"] == "completed"
+    assert set(SERVICE_KEYS) | {keys.estimate("robustloc"), keys.plan("robustloc")} <= set(everything)
+    # the get returns the very last estimate and plan that were published
+    assert Estimate.from_bytes(estimate[keys.estimate("robustloc")]) == m.estimates[-1]
+    assert Plan.from_bytes(plan[keys.plan("robustloc")]) == m.plans[-1]
+    assert other_vehicle == {}
+    assert Estimate.from_bytes(late[0]) == m.estimates[-1]
+
+
+def test_serve_honours_zenoh_config_and_says_what_it_waits_for(tmp_path):
+    port = free_port()
+    conf = tmp_path / "zenoh.json5"
+    conf.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                                "scouting": {"multicast": {"enabled": False}}}))
+    env = dict(os.environ, PYTHONUNBUFFERED="1", ZENOH_CONFIG=str(conf))
+    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--journal", str(tmp_path / "j.db"),
+                             "--vehicle", "7"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        out, err = Lines(proc.stdout), Lines(proc.stderr)
+        assert out.wait_for(f"tcp/127.0.0.1:{port}", 60), (out.lines, err.lines)
+        # at the default log level, every few seconds: which vehicle, on which key, where
+        assert err.wait_for("waiting for the heartbeat of vehicle 7 on robustloc/7/mavlink/out", 30), err.lines
+        waiting = next(line for line in err.lines if "waiting for the heartbeat" in line)
+        assert f"tcp/127.0.0.1:{port}" in waiting and str(conf) in waiting
+        # the endpoint came from $ZENOH_CONFIG alone: a client reaches the service there
+        with zenoh.open(zenoh_config(connect=(f"tcp/127.0.0.1:{port}",))) as client:
+            got = wait_until(lambda: replies(client, "robustloc/service/**"), 20)
+            assert sorted(got) == SERVICE_KEYS
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_sim_says_where_it_listens_and_warns_when_nothing_can_reach_it():
+    port = free_port()
+    cmd = [sys.executable, "-m", "robustloc", "sim", "--duration", "0.5"]
+    listening = subprocess.run(cmd + ["--zenoh-listen", f"tcp/127.0.0.1:{port}"], capture_output=True, text=True,
+                               timeout=120)
+    alone = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert listening.returncode == 0, listening.stderr
+    assert f"listen ['tcp/127.0.0.1:{port}']" in listening.stdout
+    assert "nothing outside this process can reach it" not in listening.stdout
+    assert "nothing outside this process can reach it" in alone.stdout
