@@ -17,6 +17,50 @@ from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.service.journal import JournalError
 from robustloc.service.vehicles import Control, Link, Mission
 
+_INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
+_MISSION = {"type": "object", "required": ["state", "reason", "steps", "max_steps", "paused_by_operator"],
+            "properties": {"state": {"enum": [s.value for s in Mission]}, "reason": {"type": "string"},
+                           "steps": {**_INT_MAP, "additionalProperties": {"type": "integer"}},
+                           "max_steps": {"type": "integer"},
+                           "paused_by_operator": {**_INT_MAP, "additionalProperties": {"type": "string"}}}}
+_REFUSED = {"type": "object", "required": ["ok", "error"],
+            "properties": {"ok": {"const": False}, "error": {"type": "string"}}}
+#: JSON Schemas of the ``service/{state,config,health,mission}`` replies (docs/api.md)
+REPLY_SCHEMAS = {
+    "state": {
+        "title": "ServiceState", "description": "Everything a dashboard needs (service/state).",
+        "type": "object",
+        "required": ["mission", "config", "vehicles", "estimate", "plans", "counters", "journal", "timings"],
+        "properties": {"mission": _MISSION, "config": {"type": "object"}, "vehicles": _INT_MAP,
+                       "estimate": {"type": ["object", "null"]}, "plans": _INT_MAP,
+                       "counters": {"type": "object", "additionalProperties": {"type": "integer"}},
+                       "journal": {"type": "object"}, "timings": {"type": "object"}},
+    },
+    "health": {
+        "title": "ServiceHealth", "description": "ok or degraded, and why (service/health).", "type": "object",
+        "required": ["status", "worker_alive", "mission", "vehicles_lost", "vehicles_rebooted", "uptime_s"],
+        "properties": {"status": {"enum": ["ok", "degraded"]}, "worker_alive": {"type": "boolean"},
+                       "mission": {"enum": [s.value for s in Mission]},
+                       "vehicles_lost": {"type": "array", "items": {"type": "integer"}},
+                       "vehicles_rebooted": {"type": "array", "items": {"type": "integer"}},
+                       "uptime_s": {"type": "number"}, "last_update_age_s": {"type": ["number", "null"]}},
+    },
+    "config": {
+        "title": "ServiceConfigReply",
+        "description": "Without a payload the runtime config; with one, the change's result (service/config).",
+        "oneOf": [
+            {"type": "object", "required": ["criterion", "candidates", "step"], "not": {"required": ["ok"]}},
+            {"type": "object", "required": ["ok", "config"],
+             "properties": {"ok": {"const": True}, "config": {"type": "object", "required": ["criterion"]}}},
+            _REFUSED],
+    },
+    "mission": {
+        "title": "ServiceMissionReply", "description": "The mission's state after a command (service/mission).",
+        "oneOf": [{"type": "object", "required": ["ok", "mission"],
+                   "properties": {"ok": {"const": True}, "mission": _MISSION}}, _REFUSED],
+    },
+}
+
 
 class ServiceApi:
     """Queryable handlers (mixed into ServiceCore)."""

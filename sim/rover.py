@@ -35,6 +35,29 @@ from robustloc.sim.sensors import BearingReading, CameraSensor, Goniometer, nois
 
 logger = logging.getLogger(__name__)
 
+_NUMBER = {"type": "number"}
+_XY = {"type": "array", "items": _NUMBER, "minItems": 2, "maxItems": 2}
+#: JSON Schema of one record on ``<prefix>/sim/truth`` (:meth:`RoverMotion.publish_truth`);
+#: ``bearing`` and ``camera`` appear on the records of a bearing taken
+TRUTH_SCHEMA = {
+    "title": "Truth",
+    "description": "Ground truth of one SITL event, for evaluation only (the service never reads it). "
+                   "World frame: x north, y east, m; angles rad from +x toward +y.",
+    "type": "object",
+    "properties": {
+        "vehicle": {"type": "integer"}, "time": _NUMBER, "event": {"type": "string"}, "leg": {"type": "integer"},
+        "x": _NUMBER, "y": _NUMBER, "heading": _NUMBER,
+        "believed": {"type": "array", "items": _NUMBER, "minItems": 3, "maxItems": 3},
+        "source": _XY, "scenario": {"type": "string"},
+        "bearing": {"type": "object", "required": ["measured", "true", "frame", "seq"],
+                    "properties": {"measured": _NUMBER, "true": _NUMBER, "frame": {"type": "string"},
+                                   "seq": {"type": "integer"}}},
+        "camera": {"type": "object", "required": ["shown", "true", "seq"],
+                   "properties": {"shown": _NUMBER, "true": _NUMBER, "seq": {"type": "integer"}}},
+    },
+    "required": ["vehicle", "time", "event", "leg", "x", "y", "heading", "believed", "source", "scenario"],
+}
+
 
 class LegKind(enum.Enum):
     """Why a leg is driven (it chooses the speed parameter)."""

@@ -13,13 +13,13 @@ import threading
 
 import zenoh
 import zenoh.ext
-
 from conftest import free_port, wait_until, zenoh_config
+from test_service import Mission
+from test_sim_mavproxy import Lines
+
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Estimate, Plan
 from robustloc.service.daemon import Service
-from test_service import Mission
-from test_sim_mavproxy import Lines
 
 SERVICE_KEYS = sorted(keys.service_queryable("robustloc", n) for n in keys.SERVICE_QUERYABLES)
 
@@ -98,9 +98,9 @@ def test_serve_honours_zenoh_config_and_says_what_it_waits_for(tmp_path):
 def test_sim_says_where_it_listens_and_warns_when_nothing_can_reach_it():
     port = free_port()
     cmd = [sys.executable, "-m", "robustloc", "sim", "--duration", "0.5"]
-    listening = subprocess.run(cmd + ["--zenoh-listen", f"tcp/127.0.0.1:{port}"], capture_output=True, text=True,
+    listening = subprocess.run(cmd + ["--zenoh-listen", f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, check=False,
                                timeout=120)
-    alone = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    alone = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
     assert listening.returncode == 0, listening.stderr
     assert f"listen ['tcp/127.0.0.1:{port}']" in listening.stdout
     assert "nothing outside this process can reach it" not in listening.stdout
