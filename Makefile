@@ -3,6 +3,8 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+# the ground station the tests drive; without its own requirements (pyproject.toml's test extra)
+MAVPROXY ?= MAVProxy>=1.8.70,<1.9
 
 .PHONY: demo test stress bench venv clean
 
@@ -11,6 +13,14 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q --no-deps '$(MAVPROXY)'
+	@# a venv made before MAVProxy came without its requirements holds opencv-python too; both
+	@# wrote cv2/, so removing it takes shared files: headless is reinstalled over them
+	@if $(PY) -m pip show -q opencv-python >/dev/null 2>&1; then \
+	  $(PY) -m pip uninstall -q -y opencv-python && \
+	  $(PY) -m pip install -q --force-reinstall --no-deps \
+	    "opencv-python-headless==$$($(PY) -c 'import importlib.metadata as m; print(m.version("opencv-python-headless"))')"; \
+	fi
 	@touch $(STAMP)
 
 venv: $(STAMP)

@@ -15,7 +15,9 @@ import numpy as np
 
 from robustloc.bridges.zenoh_session import add_zenoh_arguments
 from robustloc.errors import ConfigError, RobustlocError
+from robustloc.service import sdnotify
 from robustloc.service.config import load_config
+from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
 from robustloc.service.journal import open_existing
 from robustloc.service.recovery import journaled_estimator_config, replay_events
@@ -43,6 +45,8 @@ def register(sub: Any) -> None:
     p.add_argument("--scenario", help="noise-model preset or TOML (default paper-2016)")
     p.add_argument("--lag", type=int, help="fixed-lag window of the graph, updates (default 5)")
     p.add_argument("--signing-key", dest="signing_key", help="MAVLink 2 key file (mode 0600)")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the configuration (defaults, then --config, then these flags) as TOML and exit")
     add_common(p)
     add_zenoh_arguments(p)
     p.set_defaults(func=run_serve)
@@ -78,6 +82,9 @@ def run_serve(args: argparse.Namespace) -> int:
     if args.zenoh_mode != "peer":
         over["zenoh_mode"] = args.zenoh_mode
     config = load_config(args.config, over)
+    if args.print_config:
+        print(to_toml(config), end="")
+        return 0
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -90,15 +97,22 @@ def run_serve(args: argparse.Namespace) -> int:
             print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
                   f"criterion {config.criterion}, journal {config.journal}; "
                   f"zenoh {svc.zenoh_where}", flush=True)
+            sdnotify.notify(f"READY=1\nSTATUS=serving vehicles {list(config.vehicles)}")
+            watchdog = sdnotify.watchdog_interval()
             next_report = time.monotonic() + WAIT_REPORT
+            next_ping = time.monotonic()
             while not stop.wait(0.2):
                 if svc.error is not None:
                     raise RobustlocError(f"worker died: {svc.error}")
+                if watchdog is not None and time.monotonic() >= next_ping and svc.worker_alive():
+                    next_ping = time.monotonic() + watchdog
+                    sdnotify.notify("WATCHDOG=1")   # none while the worker is stuck: systemd restarts us
                 if time.monotonic() >= next_report:
                     next_report = time.monotonic() + WAIT_REPORT
                     report = svc.waiting_report()
                     if report:
                         log.warning("%s", report)
+            sdnotify.notify("STOPPING=1")
     finally:
         for s, h in old.items():
             signal.signal(s, h)

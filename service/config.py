@@ -211,6 +211,12 @@ def _validate(c: ServiceConfig) -> None:
         raise ConfigError("journal path must not be empty")
 
 
+def zenoh_field(key: str) -> str:
+    """The ServiceConfig field of a ``[zenoh]`` key: ``listen`` -> ``zenoh_listen``,
+    ``config_file`` -> ``zenoh_config``."""
+    return "zenoh_config" if key == "config_file" else f"zenoh_{key}"
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> ServiceConfig:
     """Defaults, then the TOML file at ``path`` (if given), then ``overrides`` (CLI flags).
 
@@ -243,7 +249,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
             elif section == "zenoh" and isinstance(body, dict):
                 for k, v in body.items():
                     if k in ZENOH_KEYS:
-                        data[f"zenoh_{k}"] = v
+                        data[zenoh_field(k)] = v
                     else:
                         warnings.append(f"unknown key [zenoh].{k} ignored")
             else:

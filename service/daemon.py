@@ -252,6 +252,10 @@ class Service:
             self._stop.wait(0.05)
         return True
 
+    def worker_alive(self) -> bool:
+        """The worker has looped within the last WATCHDOG s (it refreshes this every loop)."""
+        return time.monotonic() - self._alive < WATCHDOG
+
     def waiting_for(self) -> list[int]:
         """Vehicles the service has no live link to (no heartbeat yet, or lost)."""
         vehicles = self.snapshot().get("vehicles", {})
@@ -328,7 +332,7 @@ class Service:
                 body = {"state": self._state, "health": self._health,
                         "config": self._state.get("config", {})}[name]
                 if name == "health":
-                    body = dict(body, worker_alive=time.monotonic() - self._alive < WATCHDOG)
+                    body = dict(body, worker_alive=self.worker_alive())
             query.reply(keys.service_queryable(self.config.prefix, name), json.dumps(body).encode())
             return
         self._enqueue(("query", name, query, payload))
@@ -412,7 +416,7 @@ class Service:
     def _heartbeat(self) -> None:
         while True:
             # silent while the worker is unhealthy, so the vehicle's GCS failsafe acts
-            if time.monotonic() - self._alive <= WATCHDOG:
+            if self.worker_alive():
                 for link in list(self.links.values()):
                     try:
                         link.send(link.mav.heartbeat_encode(18, 8, 0, 0, 4))  # ONBOARD_CONTROLLER, INVALID, ACTIVE

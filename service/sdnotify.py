@@ -1,0 +1,47 @@
+"""systemd's readiness and watchdog protocol (``sd_notify(3)``), without libsystemd.
+
+Under a unit with ``Type=notify``, systemd passes ``$NOTIFY_SOCKET`` (a datagram socket,
+a path or an abstract name starting with ``@``) and, with ``WatchdogSec=``,
+``$WATCHDOG_USEC``. :func:`notify` sends one state such as ``"READY=1"``; outside
+systemd (no ``$NOTIFY_SOCKET``) it does nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+from collections.abc import Mapping
+
+log = logging.getLogger(__name__)
+
+
+def notify(state: str, env: Mapping[str, str] | None = None) -> bool:
+    """Send ``state`` (e.g. ``"READY=1\\nSTATUS=serving"``) to systemd; True if sent."""
+    env = os.environ if env is None else env
+    address = env.get("NOTIFY_SOCKET", "")
+    if not address:
+        return False
+    if address.startswith("@"):
+        address = "\0" + address[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as sock:
+            sock.sendto(state.encode(), address)
+    except OSError as exc:
+        log.warning("sd_notify %r to %s failed: %s", state.split("\n")[0], env.get("NOTIFY_SOCKET"), exc)
+        return False
+    return True
+
+
+def watchdog_interval(env: Mapping[str, str] | None = None) -> float | None:
+    """Seconds between ``WATCHDOG=1`` pings (half of ``$WATCHDOG_USEC``), or None when
+    systemd asked for none (or asked another process: ``$WATCHDOG_PID``)."""
+    env = os.environ if env is None else env
+    try:
+        usec = int(env.get("WATCHDOG_USEC", ""))
+    except ValueError:
+        return None
+    pid = env.get("WATCHDOG_PID")
+    if usec <= 0 or (pid and pid != str(os.getpid())):
+        return None
+    return usec / 2e6
