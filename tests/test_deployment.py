@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 from conftest import free_port
 
+import robustloc
 from robustloc.cli import main
 from robustloc.service.config import ServiceConfig, load_config
 
@@ -95,7 +96,8 @@ def test_a_built_wheel_ships_every_example_and_the_module_entry(tmp_path):
     done = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"),
                            str(src)], capture_output=True, text=True, timeout=600, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
-    (wheel,) = (tmp_path / "dist").glob("robustloc-*.whl")
+    # one version source: robustloc.__version__
+    (wheel,) = (tmp_path / "dist").glob(f"robustloc-{robustloc.__version__}-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     examples = sorted(p.name for p in EXAMPLES.iterdir())
     assert {"zenoh-acl.json5", "zenoh-tls-peer.json5", "service.toml", "robustloc.service"} <= set(examples)
