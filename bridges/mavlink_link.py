@@ -100,6 +100,7 @@ class MavlinkLink:
         self._stats = dict.fromkeys(self.COUNTERS, 0)
         self._stats_lock = threading.Lock()
         self._callbacks: list[MessageCallback] = []
+        self._taps: list[Callable[[bytes], None]] = []
         self._inbox: queue.Queue[bytes | None] = queue.Queue(maxsize=queue_size)
         self._messages: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
         self._closed = threading.Event()
@@ -145,6 +146,11 @@ class MavlinkLink:
         if not callable(fn):
             raise InputError(f"callback must be callable, got {fn!r}")
         self._callbacks.append(fn)
+
+    def add_frame_tap(self, fn: Callable[[bytes], None]) -> None:
+        """Call ``fn(frame)`` with every raw frame this link sends and every good frame it
+        receives, as on the wire (a tlog recorder); on the sending or receiving thread."""
+        self._taps.append(fn)
 
     def remove_callback(self, fn: MessageCallback) -> None:
         if fn in self._callbacks:
@@ -257,6 +263,7 @@ class MavlinkLink:
                 self._publisher.put(frame)
             except zenoh.ZError as exc:
                 raise TransportError(f"cannot publish on {self.tx_key}: {exc}") from exc
+        self._tap(frame)
 
     def _on_matching(self, status: Any) -> None:
         if status.matching:
@@ -303,7 +310,16 @@ class MavlinkLink:
                 self._reject(error, chunk.data)
                 continue
             self._count("received")
+            self._tap(chunk.data)
             self._deliver(msg)
+
+    def _tap(self, frame: bytes) -> None:
+        for fn in self._taps:
+            try:
+                fn(frame)
+            except Exception:  # a recorder must not break the link
+                self._count("callback_errors")
+                logger.exception("MAVLink frame tap %r failed", fn)
 
     def _reject(self, reason: str, frame: bytes) -> None:
         self._count(reason)

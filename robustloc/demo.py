@@ -11,7 +11,8 @@ MAVLink over Zenoh exactly as it would drive ArduPilot; the demo itself only wat
 plot), which the service never reads.
 
 Outputs in ``out``: ``trajectory.png``, ``result.json``
-(``{"steps", "error", "criterion", "wall_s", ...}``) and ``journal.db``.
+(``{"steps", "error", "criterion", "wall_s", ...}``), ``journal.db`` and ``vehicle-1.tlog``
+(the MAVLink traffic both ways, as MAVProxy logs it: ``mavlogdump.py``, MAVExplorer).
 """
 
 from __future__ import annotations
@@ -150,7 +151,7 @@ def run_demo_mission(opts: DemoOptions) -> DemoResult:
                           session=veh_session)
         if opts.camera:
             bridge = VisionBridge(veh_session, 1, opts.prefix)
-        with Service(config, session=svc_session) as svc:
+        with Service(config, session=svc_session, tlog_dir=opts.out) as svc:
             with sim:
                 deadline = time.monotonic() + opts.timeout
                 done_steps = 0

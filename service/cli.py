@@ -5,13 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import signal
 import threading
 import time
 from typing import Any
-
-import numpy as np
 
 from robustloc.bridges.zenoh_session import add_zenoh_arguments
 from robustloc.errors import ConfigError, RobustlocError
@@ -19,8 +16,9 @@ from robustloc.service import sdnotify
 from robustloc.service.config import load_config
 from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
+from robustloc.service.export import estimate_rows, sigma_max, write_csv
 from robustloc.service.journal import open_existing
-from robustloc.service.recovery import journaled_estimator_config, replay_events
+from robustloc.service.recovery import journaled_estimator_config, replay_timed
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +43,8 @@ def register(sub: Any) -> None:
     p.add_argument("--scenario", help="noise-model preset or TOML (default paper-2016)")
     p.add_argument("--lag", type=int, help="fixed-lag window of the graph, updates (default 5)")
     p.add_argument("--signing-key", dest="signing_key", help="MAVLink 2 key file (mode 0600)")
+    p.add_argument("--tlog-dir", dest="tlog_dir", metavar="DIR",
+                   help="record each vehicle's MAVLink traffic to DIR/vehicle-<id>.tlog (MAVProxy's format)")
     p.add_argument("--print-config", action="store_true",
                    help="print the configuration (defaults, then --config, then these flags) as TOML and exit")
     add_common(p)
@@ -56,6 +56,8 @@ def register(sub: Any) -> None:
     r.add_argument("--config", help="service TOML file the journal was written with (noise model)")
     r.add_argument("--every", type=int, default=10, help="print every N-th estimate (default 10)")
     r.add_argument("--json", action="store_true", help="print one JSON object per estimate")
+    r.add_argument("--csv", metavar="FILE", help="also write every estimate to FILE: time, source, its 2x2 "
+                                               "covariance, each vehicle's pose (docs/deployment.md#logs)")
     r.set_defaults(func=run_replay)
 
 
@@ -93,7 +95,7 @@ def run_serve(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        with Service(config) as svc:
+        with Service(config, tlog_dir=args.tlog_dir) as svc:
             print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
                   f"criterion {config.criterion}, journal {config.journal}; "
                   f"zenoh {svc.zenoh_where}", flush=True)
@@ -127,7 +129,10 @@ def run_replay(args: argparse.Namespace) -> int:
     with open_existing(args.journal) as journal:
         events = list(journal.events())
     # the graph the live run built (its estimator, lag, scenario), whatever the defaults now
-    _est, snaps = replay_events(events, journaled_estimator_config(events, config))
+    _est, timed = replay_timed(events, journaled_estimator_config(events, config))
+    snaps = [snap for _wall, snap in timed]
+    if args.csv:
+        write_csv(args.csv, *estimate_rows(timed))
     if not snaps:
         print(f"{args.journal}: {len(events)} events, no bearing")
         return 0
@@ -137,9 +142,7 @@ def run_replay(args: argparse.Namespace) -> int:
     for i, s in enumerate(snaps):
         if i % every and i != len(snaps) - 1:
             continue
-        sig = None
-        if s.source_cov is not None:
-            sig = math.sqrt(max(float(np.linalg.eigvalsh(s.source_cov)[-1]), 0.0))
+        sig = sigma_max(s.source_cov)
         if args.json:
             print(json.dumps({"update": s.step, "bearings": s.bearings, "observable": s.observable,
                               "source": None if s.source is None else [float(c) for c in s.source],

@@ -30,6 +30,7 @@ import queue
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -38,8 +39,9 @@ import zenoh.ext
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import SigningConfig, load_key
+from robustloc.bridges.tlog import TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, open_session
-from robustloc.errors import RobustlocError
+from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.journal import Journal, JournalError
@@ -105,10 +107,14 @@ class _ZenohOutputs:
 
 class Service:
     """robustloc's daemon (see module docstring). ``session``: reuse an open Zenoh
-    session (tests, the demo); otherwise one is opened from the config."""
+    session (tests, the demo); otherwise one is opened from the config. ``tlog_dir``:
+    record each vehicle's MAVLink traffic, both ways, to ``<tlog_dir>/vehicle-<id>.tlog``."""
 
-    def __init__(self, config: ServiceConfig, session: zenoh.Session | None = None) -> None:
+    def __init__(self, config: ServiceConfig, session: zenoh.Session | None = None,
+                 tlog_dir: str | Path | None = None) -> None:
         self.config = config
+        self.tlog_dir = None if tlog_dir is None else Path(tlog_dir)
+        self._tlogs: list[TlogWriter] = []
         self._own_session = session is None
         if config.signing_key:
             load_key(config.signing_key)  # refuse a bad key file (mode, size) before the journal is written
@@ -153,6 +159,9 @@ class Service:
                                    source_component=self.config.component_id, signing=signing, inline=True)
                 link.add_callback(lambda msg, v=v: self._enqueue(("mavlink", v, msg)))
                 self.links[v] = link
+                if self.tlog_dir is not None:
+                    self._tlogs.append(self._open_tlog(v))
+                    link.add_frame_tap(self._tlogs[-1].write)
             for topic in PUBLISHED:
                 self._declare_published(topic)
             self.core = ServiceCore(self.config, self.journal, _ZenohOutputs(self))
@@ -215,6 +224,9 @@ class Service:
         for link in self.links.values():
             link.close()
         self.links = {}
+        for tlog in self._tlogs:
+            tlog.close()
+        self._tlogs = []
         for pub in self.publishers.values():
             try:
                 pub.undeclare()
@@ -251,6 +263,13 @@ class Service:
                 return False
             self._stop.wait(0.05)
         return True
+
+    def _open_tlog(self, vehicle: int) -> TlogWriter:
+        try:
+            self.tlog_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"cannot create the tlog directory {self.tlog_dir}: {exc}") from exc
+        return TlogWriter(self.tlog_dir / f"vehicle-{vehicle}.tlog")
 
     def worker_alive(self) -> bool:
         """The worker has looped within the last WATCHDOG s (it refreshes this every loop)."""

@@ -64,8 +64,15 @@ def journaled_estimator_config(events, config: ServiceConfig) -> ServiceConfig:
 
 def replay_events(events, config: ServiceConfig):
     """Rebuild an estimator from journal events; returns (estimator, snapshots)."""
+    est, timed = replay_timed(events, config)
+    return est, [snap for _wall, snap in timed]
+
+
+def replay_timed(events, config: ServiceConfig):
+    """As :func:`replay_events`, each snapshot with the wall time (s since the epoch) its
+    update was journaled at (None for events given as ``(kind, payload)`` pairs)."""
     est = make_estimator(config.estimator, estimator_config(config))
-    snaps = []
+    timed = []
     for ev in events:
         try:
             snap = apply_event(est, ev)
@@ -73,8 +80,8 @@ def replay_events(events, config: ServiceConfig):
             log.warning("journal event %s refused on replay: %s", getattr(ev, "seq", "?"), exc)
             continue
         if snap is not None:
-            snaps.append(snap)
-    return est, snaps
+            timed.append((getattr(ev, "wall", None), snap))
+    return est, timed
 
 
 
