@@ -83,6 +83,8 @@ def run_serve(args: argparse.Namespace) -> int:
         over["zenoh_config"] = args.zenoh_config
     if args.zenoh_mode != "peer":
         over["zenoh_mode"] = args.zenoh_mode
+    if args.zenoh_multicast_scouting:
+        over["zenoh_multicast_scouting"] = True
     config = load_config(args.config, over)
     if args.print_config:
         print(to_toml(config), end="")

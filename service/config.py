@@ -48,7 +48,7 @@ SERVICE_SYSTEM_ID = 245
 #: what the service commands the vehicles it controls when a mission ends
 ON_COMPLETE = ("hold", "disarm", "rtl", "none")
 RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget")
-ZENOH_KEYS = ("mode", "listen", "connect", "config_file")
+ZENOH_KEYS = ("mode", "listen", "connect", "config_file", "multicast_scouting")
 # what the graph is built with: journaled at start, so a replay rebuilds the same graph
 ESTIMATOR_KEYS = ("estimator", "lag", "scenario")
 
@@ -88,6 +88,7 @@ class ServiceConfig:
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
     zenoh_config: str = ""                  # zenoh JSON5 file replacing the defaults
+    zenoh_multicast_scouting: bool = False  # UDP multicast discovery of peers (off: explicit endpoints only)
     warnings: tuple[str, ...] = field(default=(), compare=False)
 
     def __post_init__(self) -> None:

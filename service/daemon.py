@@ -78,7 +78,8 @@ def pin_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
 def zenoh_settings(config: ServiceConfig) -> ZenohSettings:
     """The service's Zenoh settings; with no ``zenoh_config`` file, ``$ZENOH_CONFIG`` names one."""
     return ZenohSettings.from_env(mode=config.zenoh_mode, listen=tuple(config.zenoh_listen),
-                                  connect=tuple(config.zenoh_connect), config_file=config.zenoh_config or None)
+                                  connect=tuple(config.zenoh_connect), config_file=config.zenoh_config or None,
+                                  multicast_scouting=config.zenoh_multicast_scouting)
 
 
 def _published_key(prefix: str, topic: str) -> str:

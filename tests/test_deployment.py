@@ -21,6 +21,7 @@ from conftest import free_port
 import robustloc
 from robustloc.cli import main
 from robustloc.service.config import ServiceConfig, load_config
+from robustloc.service.daemon import zenoh_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "service" / "examples"
@@ -28,7 +29,7 @@ SAMPLE = EXAMPLES / "service.toml"
 UNIT = EXAMPLES / "robustloc.service"
 
 
-def test_sample_config_is_print_config_of_the_defaults_and_loads_back(capsys, tmp_path):
+def test_sample_config_is_print_config_of_the_defaults_and_loads_back(capsys, tmp_path, monkeypatch):
     assert main(["serve", "--print-config"]) == 0
     printed = capsys.readouterr().out
     assert printed == SAMPLE.read_text(), "service/examples/service.toml is stale: robustloc serve --print-config"
@@ -42,11 +43,16 @@ def test_sample_config_is_print_config_of_the_defaults_and_loads_back(capsys, tm
     conf = tmp_path / "mine.toml"
     conf.write_text('[service]\ncriterion = "lookahead-d"\n[zenoh]\nconfig_file = "z.json5"\n')
     assert main(["serve", "--config", str(conf), "--print-config", "--vehicle", "3", "--vehicle", "4",
-                 "--zenoh-listen", "tcp/127.0.0.1:7447"]) == 0
+                 "--zenoh-listen", "tcp/127.0.0.1:7447", "--zenoh-multicast-scouting"]) == 0
     (tmp_path / "printed.toml").write_text(capsys.readouterr().out)
     again = load_config(tmp_path / "printed.toml")
     assert again == ServiceConfig(criterion="lookahead-d", vehicles=(3, 4), zenoh_listen=("tcp/127.0.0.1:7447",),
-                                  zenoh_config="z.json5")
+                                  zenoh_config="z.json5", zenoh_multicast_scouting=True)
+    # and the service opens its session with what the flags said, $ZENOH_CONFIG aside
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    assert zenoh_settings(again).multicast_scouting and zenoh_settings(again).config_file == "z.json5"
+    monkeypatch.setenv("ZENOH_CONFIG", "/etc/z.json5")
+    assert zenoh_settings(ServiceConfig()).config_file == "/etc/z.json5"
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
