@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "robustloc.sim.cli",       # sim
     "robustloc.sim.compare",   # compare
     "robustloc.bridges.cli",   # bridge udp, bridge vision
+    "robustloc.client",        # client
     "robustloc.schemas",       # schemas
 )
 

@@ -1,0 +1,66 @@
+"""``robustloc client`` against a running service over real Zenoh: status, estimate, watch,
+config get/set, mission commands; refusals and silence are one line and exit 1."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import free_port, wait_until
+from test_service import Mission
+
+from robustloc.bridges.messages import Estimate
+from robustloc.cli import main
+from robustloc.client import parse_changes
+from robustloc.errors import ConfigError
+from robustloc.service.daemon import Service
+
+
+def client(capsys, endpoint: str, *args: str) -> tuple[int, list, str]:
+    code = main(["client", "--zenoh-connect", endpoint, "--timeout", "10", *args])
+    out, err = capsys.readouterr()
+    return code, [json.loads(line) for line in out.splitlines() if line.strip()], err
+
+
+def test_client_reads_and_commands_the_service(tmp_path, capsys):
+    m = Mission(tmp_path, steps=4, autostart=False)
+    ep = m.pair.endpoint
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            m.start_sims()
+            code, (status,), _ = client(capsys, ep, "status")
+            assert code == 0 and status["mission"]["state"] == "idle" and "status" in status["health"]
+            code, _, err = client(capsys, ep, "mission", "pause")
+            assert code == 1 and err.count("\n") == 1 and "cannot pause a idle mission" in err
+            code, (cfg,), _ = client(capsys, ep, "config", "set", "candidates=90", "criterion=uncertainty-d")
+            assert code == 0 and cfg["candidates"] == 90 and cfg["criterion"] == "uncertainty-d"
+            code, _, err = client(capsys, ep, "config", "set", "candidates=-1")
+            assert code == 1 and "candidates" in err
+            code, (cfg,), _ = client(capsys, ep, "config", "get")
+            assert cfg["candidates"] == 90
+            code, (mission,), _ = client(capsys, ep, "mission", "start")
+            assert code == 0 and mission["state"] == "running"
+            assert svc.wait(timeout=60), "mission did not complete"
+            assert wait_until(lambda: len(m.estimates) >= 4, 5)
+            code, (est,), _ = client(capsys, ep, "estimate")
+            assert Estimate.from_dict(est) == m.estimates[-1]
+            # a late watcher gets the latest estimate and plan at once
+            code, lines, _ = client(capsys, ep, "watch", "--count", "2")
+            assert code == 0 and {line["key"] for line in lines} == {"robustloc/estimate", "robustloc/plan"}
+        m.stop_sims()
+    finally:
+        m.close()
+
+
+def test_client_without_a_service_says_where_it_looked(capsys):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    assert main(["client", "--zenoh-connect", ep, "--timeout", "0.5", "status"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no reply on robustloc/service/health" in err and ep in err
+
+
+def test_parse_changes():
+    assert parse_changes(["candidates=90", "criterion=lookahead-d", "guard=false"]) == {
+        "candidates": 90, "criterion": "lookahead-d", "guard": False}
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        parse_changes(["candidates"])
