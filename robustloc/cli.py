@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "robustloc.sim.compare",   # compare
     "robustloc.bridges.cli",   # bridge udp, bridge vision
     "robustloc.client",        # client
+    "robustloc.export",        # export
     "robustloc.schemas",       # schemas
 )
 

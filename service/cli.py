@@ -16,9 +16,7 @@ from robustloc.service import sdnotify
 from robustloc.service.config import load_config
 from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
-from robustloc.service.export import estimate_rows, sigma_max, write_csv
-from robustloc.service.journal import open_existing
-from robustloc.service.recovery import journaled_estimator_config, replay_timed
+from robustloc.service.export import replay_journal, sigma_max
 
 log = logging.getLogger(__name__)
 
@@ -56,8 +54,6 @@ def register(sub: Any) -> None:
     r.add_argument("--config", help="service TOML file the journal was written with (noise model)")
     r.add_argument("--every", type=int, default=10, help="print every N-th estimate (default 10)")
     r.add_argument("--json", action="store_true", help="print one JSON object per estimate")
-    r.add_argument("--csv", metavar="FILE", help="also write every estimate to FILE: time, source, its 2x2 "
-                                               "covariance, each vehicle's pose (docs/deployment.md#logs)")
     r.set_defaults(func=run_replay)
 
 
@@ -127,14 +123,9 @@ def run_serve(args: argparse.Namespace) -> int:
 def run_replay(args: argparse.Namespace) -> int:
     if args.every < 1:
         raise ConfigError(f"--every must be a positive integer, got {args.every}")
-    config = load_config(args.config, {"journal": args.journal})
-    with open_existing(args.journal) as journal:
-        events = list(journal.events())
     # the graph the live run built (its estimator, lag, scenario), whatever the defaults now
-    _est, timed = replay_timed(events, journaled_estimator_config(events, config))
+    events, timed = replay_journal(args.journal, args.config)
     snaps = [snap for _wall, snap in timed]
-    if args.csv:
-        write_csv(args.csv, *estimate_rows(timed))
     if not snaps:
         print(f"{args.journal}: {len(events)} events, no bearing")
         return 0

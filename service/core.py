@@ -28,7 +28,7 @@ import numpy as np
 
 from robustloc.bridges.messages import Diagnostics, Estimate, Plan
 from robustloc.errors import InputError, RobustlocError
-from robustloc.graphs.estimator import make_estimator
+from robustloc.graphs.estimator import EstimateSnapshot, make_estimator
 from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
 from robustloc.service.api import ServiceApi
 from robustloc.service.config import ServiceConfig
@@ -48,6 +48,19 @@ class Outputs(Protocol):
     def commands_sent(self) -> None: ...   # a target was handed over: let it go out before anything else
 
 
+
+
+def estimate_message(snap: EstimateSnapshot, wall: float, **extra: Any) -> Estimate:
+    """The Estimate message of an estimator snapshot at ``wall`` (s since the epoch);
+    ``extra``: criterion, criterion_value, timings. Observable only with a source and a
+    finite covariance."""
+    cov = None if snap.source_cov is None or not np.all(np.isfinite(snap.source_cov)) else tuple(
+        tuple(float(c) for c in row) for row in snap.source_cov)
+    return Estimate(step=snap.step, time=wall,
+                    source=None if snap.source is None else tuple(float(c) for c in snap.source),
+                    source_cov=cov, poses={v: tuple(p) for v, p in snap.poses.items()},
+                    observable=bool(snap.observable and snap.source is not None and cov is not None),
+                    reason=snap.reason, **extra)
 
 class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
     """Single-threaded service logic (see module docstring)."""
@@ -255,16 +268,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if snap is None:
             return
         plan_scores = [p.score for p in self.last_plan.values()]
-        est = Estimate(
-            step=snap.step, time=time.time(),
-            source=None if snap.source is None else tuple(float(c) for c in snap.source),
-            source_cov=None if snap.source_cov is None or not np.all(np.isfinite(snap.source_cov))
-            else tuple(tuple(float(c) for c in row) for row in snap.source_cov),
-            poses={v: tuple(p) for v, p in snap.poses.items()},
-            criterion=self.config.criterion,
-            criterion_value=plan_scores[-1] if plan_scores else None,
-            observable=bool(snap.observable and snap.source is not None and snap.source_cov is not None),
-            reason=snap.reason, timings=dict(self.timings))
+        est = estimate_message(snap, time.time(), criterion=self.config.criterion,
+                               criterion_value=plan_scores[-1] if plan_scores else None, timings=dict(self.timings))
         self.out.publish("estimate", est.to_bytes())
 
     def tick(self, now: float) -> None:

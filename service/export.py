@@ -1,4 +1,4 @@
-"""Estimates of a journal as CSV (``robustloc replay JOURNAL --csv FILE``), for
+"""Estimates of a journal as a table (``robustloc export JOURNAL --format csv``), for
 spreadsheets, pandas and plotting tools.
 
 One row per estimator update, from the replay (the same estimates the live run
@@ -19,9 +19,23 @@ from typing import Any
 from robustloc.errors import ConfigError
 from robustloc.graphs.criteria import covariance_criteria
 from robustloc.graphs.estimator import EstimateSnapshot
+from robustloc.service.config import load_config
+from robustloc.service.journal import JournalEvent, open_existing
+from robustloc.service.recovery import journaled_estimator_config, replay_timed
 
 COLUMNS = ("update", "wall_time", "bearings", "observable", "source_x", "source_y",
            "cov_xx", "cov_xy", "cov_yy", "sigma_max", "reason")
+
+
+def replay_journal(journal: str | Path, config: str | Path | None = None,
+                   ) -> tuple[list[JournalEvent], list[tuple[float | None, EstimateSnapshot]]]:
+    """A journal's events and its replayed ``(wall, snapshot)`` pairs, with the graph the
+    live run built (its journaled estimator, lag and scenario; ``config`` for the rest)."""
+    cfg = load_config(config, {"journal": str(journal)})
+    with open_existing(journal) as j:
+        events = list(j.events())
+    _est, timed = replay_timed(events, journaled_estimator_config(events, cfg))
+    return events, timed
 
 
 def sigma_max(cov: Any) -> float | None:

@@ -11,15 +11,19 @@ import sys
 import threading
 from pathlib import Path
 
+import jsonschema
 from conftest import wait_until
+from mcap.reader import make_reader
 from pymavlink import mavutil
 from test_service import Mission
 
 from robustloc.bridges import keys
 from robustloc.bridges.framing import decode_frame, load_dialect, new_mavlink
+from robustloc.bridges.messages import Estimate
 from robustloc.bridges.tlog import TlogWriter
 from robustloc.cli import main
 from robustloc.service.daemon import Service
+from robustloc.service.journal import Journal
 
 MAVLOGDUMP = Path(sys.executable).parent / "mavlogdump.py"
 
@@ -81,7 +85,7 @@ def test_service_tlog_holds_every_target_it_sent_and_the_csv_every_estimate(tmp_
     assert {b["data"]["type"] for b in beats} >= {10, 18}
     assert dump(tlog, "LOCAL_POSITION_NED")
     # the CSV of the journal's estimates: the very estimates the live run published
-    assert main(["replay", str(tmp_path / "journal.db"), "--csv", str(tmp_path / "est.csv")]) == 0
+    assert main(["export", str(tmp_path / "journal.db"), "--format", "csv", "--out", str(tmp_path / "est.csv")]) == 0
     with (tmp_path / "est.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == len(m.estimates)
@@ -94,6 +98,24 @@ def test_service_tlog_holds_every_target_it_sent_and_the_csv_every_estimate(tmp_
         x, y, _theta = est.poses[1]
         assert (float(row["vehicle_1_x"]), float(row["vehicle_1_y"])) == (x, y)
         assert float(row["wall_time"]) > 1.7e9
+    # the MCAP: every journaled bearing, plan and odometry step, every estimate, each
+    # valid against the JSON Schema its channel carries
+    assert main(["export", str(tmp_path / "journal.db"), "--format", "mcap", "--out", str(tmp_path / "m.mcap")]) == 0
+    with (tmp_path / "m.mcap").open("rb") as fh:
+        messages = [(ch.topic, json.loads(msg.data), json.loads(sc.data), msg.log_time)
+                    for sc, ch, msg in make_reader(fh).iter_messages()]
+    with Journal(tmp_path / "journal.db") as j:
+        journaled = {kind: [e.payload for e in j.events((kind,))] for kind in ("bearing", "plan", "odometry")}
+    by_topic = {t: [obj for topic, obj, _s, _t in messages if topic == t]
+                for t in ("/estimate", "/bearing", "/plan", "/odometry")}
+    for kind, payloads in journaled.items():
+        assert [{k: v for k, v in obj.items() if k not in ("type", "schema")} for obj in by_topic[f"/{kind}"]] \
+            == payloads, kind
+    assert [Estimate.from_dict(obj).source for obj in by_topic["/estimate"]] == [e.source for e in m.estimates]
+    assert [p["score"] for p in by_topic["/plan"]] == [p.score for p in m.plans]
+    for topic, obj, schema, _t in messages:
+        assert jsonschema.Draft202012Validator(schema).is_valid(obj), (topic, obj)
+    assert [t for *_x, t in messages] == sorted(t for *_x, t in messages)
 
 
 def test_demo_writes_vehicle_1_tlog(tmp_path):

@@ -1,0 +1,96 @@
+"""``robustloc export JOURNAL --format csv|mcap --out FILE``: a journal in formats other
+tools read (docs/deployment.md#logs).
+
+- ``csv``: one row per estimator update (:mod:`robustloc.service.export`).
+- ``mcap``: for Foxglove and the ``mcap`` tools; JSON messages, each channel with its
+  JSON Schema (``jsonschema`` encoding, the schemas of ``docs/schemas/``), log time = the
+  wall time the journal recorded: ``/estimate`` (the replayed estimates, as the service
+  published them), ``/bearing``, ``/plan`` (with scores) and ``/odometry`` (the vehicles'
+  telemetry the service turned into odometry), one message per journal event.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from robustloc.bridges.messages import SCHEMA_VERSION
+from robustloc.errors import ConfigError
+from robustloc.schemas import DIALECT, all_schemas
+from robustloc.service.core import estimate_message
+from robustloc.service.export import estimate_rows, replay_journal, write_csv
+
+FORMATS = ("csv", "mcap")
+
+#: the journal's odometry event (service/vehicles.py), as the /odometry channel carries it
+ODOMETRY_SCHEMA = {
+    "$schema": DIALECT, "$id": "robustloc/odometry.schema.json", "title": "Odometry",
+    "description": "One step of a vehicle's odometry from its telemetry: belief (x, y) m and displacement m, "
+                   "world frame (x north, y east); heading rad from +x toward +y; time s, vehicle clock.",
+    "type": "object", "required": ["vehicle", "time", "belief", "displacement", "heading"],
+    "properties": {"vehicle": {"type": "integer"}, "time": {"type": "number"}, "heading": {"type": "number"},
+                   "belief": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2},
+                   "displacement": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2}},
+}
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("export", help="a journal as CSV (estimates) or MCAP (estimates, bearings, plans, odometry)")
+    p.add_argument("journal", help="journal file written by serve/demo")
+    p.add_argument("--format", choices=FORMATS, required=True, help="csv or mcap")
+    p.add_argument("--out", required=True, help="file to write")
+    p.add_argument("--config", help="service TOML file the journal was written with (noise model)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    events, timed = replay_journal(args.journal, args.config)
+    if args.format == "csv":
+        write_csv(args.out, *estimate_rows(timed))
+    else:
+        write_mcap(args.out, events, timed)
+    print(f"{args.out}: {len(timed)} estimates from {len(events)} journal events")
+    return 0
+
+
+def mcap_messages(events: list, timed: list) -> list[tuple[str, float, dict[str, Any]]]:
+    """(channel, wall time s, JSON object) of every message of the MCAP, in log-time order."""
+    out: list[tuple[str, float, dict[str, Any]]] = []
+    for ev in events:
+        if ev.kind in ("bearing", "plan"):
+            out.append((ev.kind, ev.wall, {**ev.payload, "type": ev.kind, "schema": SCHEMA_VERSION}))
+        elif ev.kind == "odometry":
+            out.append(("odometry", ev.wall, dict(ev.payload)))
+    for wall, snap in timed:
+        e = estimate_message(snap, wall)
+        out.append(("estimate", wall, json.loads(e.to_bytes())))
+    out.sort(key=lambda m: m[1])   # stable: an update's estimate after the events journaled with it
+    return out
+
+
+def write_mcap(path: str | Path, events: list, timed: list) -> None:
+    """The MCAP file of a journal (see the module docstring)."""
+    try:
+        from mcap.writer import Writer
+    except ImportError as exc:
+        raise ConfigError("export --format mcap needs the mcap package: pip install 'robustloc[export]'") from exc
+    schemas = {name.removesuffix(".schema.json"): s for name, s in all_schemas().items()}
+    schemas["odometry"] = ODOMETRY_SCHEMA
+    try:
+        with Path(path).open("wb") as fh:
+            writer = Writer(fh)
+            writer.start(profile="", library="robustloc")
+            channels = {}
+            for topic in ("estimate", "bearing", "plan", "odometry"):
+                sid = writer.register_schema(name=schemas[topic]["title"], encoding="jsonschema",
+                                             data=json.dumps(schemas[topic]).encode())
+                channels[topic] = writer.register_channel(topic=f"/{topic}", message_encoding="json", schema_id=sid)
+            for seq, (topic, wall, obj) in enumerate(mcap_messages(events, timed)):
+                ns = int(wall * 1e9)
+                writer.add_message(channel_id=channels[topic], log_time=ns, publish_time=ns, sequence=seq,
+                                   data=json.dumps(obj, separators=(",", ":")).encode())
+            writer.finish()
+    except OSError as exc:
+        raise ConfigError(f"cannot write {path}: {exc}") from exc
