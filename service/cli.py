@@ -5,21 +5,22 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import signal
 import threading
+import time
 from typing import Any
-
-import numpy as np
 
 from robustloc.bridges.zenoh_session import add_zenoh_arguments
 from robustloc.errors import ConfigError, RobustlocError
+from robustloc.service import sdnotify
 from robustloc.service.config import load_config
+from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
-from robustloc.service.journal import open_existing
-from robustloc.service.recovery import journaled_estimator_config, replay_events
+from robustloc.service.export import replay_journal, sigma_max
 
 log = logging.getLogger(__name__)
+
+WAIT_REPORT = 5.0   # s between "waiting for the heartbeat of ..." lines while a vehicle is not heard
 
 
 def add_common(p: argparse.ArgumentParser) -> None:
@@ -40,6 +41,10 @@ def register(sub: Any) -> None:
     p.add_argument("--scenario", help="noise-model preset or TOML (default paper-2016)")
     p.add_argument("--lag", type=int, help="fixed-lag window of the graph, updates (default 5)")
     p.add_argument("--signing-key", dest="signing_key", help="MAVLink 2 key file (mode 0600)")
+    p.add_argument("--tlog-dir", dest="tlog_dir", metavar="DIR",
+                   help="record each vehicle's MAVLink traffic to DIR/vehicle-<id>.tlog (MAVProxy's format)")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the configuration (defaults, then --config, then these flags) as TOML and exit")
     add_common(p)
     add_zenoh_arguments(p)
     p.set_defaults(func=run_serve)
@@ -74,7 +79,12 @@ def run_serve(args: argparse.Namespace) -> int:
         over["zenoh_config"] = args.zenoh_config
     if args.zenoh_mode != "peer":
         over["zenoh_mode"] = args.zenoh_mode
+    if args.zenoh_multicast_scouting:
+        over["zenoh_multicast_scouting"] = True
     config = load_config(args.config, over)
+    if args.print_config:
+        print(to_toml(config), end="")
+        return 0
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -83,12 +93,26 @@ def run_serve(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        with Service(config) as svc:
+        with Service(config, tlog_dir=args.tlog_dir) as svc:
             print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
-                  f"criterion {config.criterion}, journal {config.journal}", flush=True)
+                  f"criterion {config.criterion}, journal {config.journal}; "
+                  f"zenoh {svc.zenoh_where}", flush=True)
+            sdnotify.notify(f"READY=1\nSTATUS=serving vehicles {list(config.vehicles)}")
+            watchdog = sdnotify.watchdog_interval()
+            next_report = time.monotonic() + WAIT_REPORT
+            next_ping = time.monotonic()
             while not stop.wait(0.2):
                 if svc.error is not None:
                     raise RobustlocError(f"worker died: {svc.error}")
+                if watchdog is not None and time.monotonic() >= next_ping and svc.worker_alive():
+                    next_ping = time.monotonic() + watchdog
+                    sdnotify.notify("WATCHDOG=1")   # none while the worker is stuck: systemd restarts us
+                if time.monotonic() >= next_report:
+                    next_report = time.monotonic() + WAIT_REPORT
+                    report = svc.waiting_report()
+                    if report:
+                        log.warning("%s", report)
+            sdnotify.notify("STOPPING=1")
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -99,11 +123,9 @@ def run_serve(args: argparse.Namespace) -> int:
 def run_replay(args: argparse.Namespace) -> int:
     if args.every < 1:
         raise ConfigError(f"--every must be a positive integer, got {args.every}")
-    config = load_config(args.config, {"journal": args.journal})
-    with open_existing(args.journal) as journal:
-        events = list(journal.events())
     # the graph the live run built (its estimator, lag, scenario), whatever the defaults now
-    _est, snaps = replay_events(events, journaled_estimator_config(events, config))
+    events, timed = replay_journal(args.journal, args.config)
+    snaps = [snap for _wall, snap in timed]
     if not snaps:
         print(f"{args.journal}: {len(events)} events, no bearing")
         return 0
@@ -113,9 +135,7 @@ def run_replay(args: argparse.Namespace) -> int:
     for i, s in enumerate(snaps):
         if i % every and i != len(snaps) - 1:
             continue
-        sig = None
-        if s.source_cov is not None:
-            sig = math.sqrt(max(float(np.linalg.eigvalsh(s.source_cov)[-1]), 0.0))
+        sig = sigma_max(s.source_cov)
         if args.json:
             print(json.dumps({"update": s.step, "bearings": s.bearings, "observable": s.observable,
                               "source": None if s.source is None else [float(c) for c in s.source],

@@ -49,7 +49,7 @@ SERVICE_SYSTEM_ID = 245
 #: what the service commands the vehicles it controls when a mission ends
 ON_COMPLETE = ("hold", "disarm", "rtl", "none")
 RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget")
-ZENOH_KEYS = ("mode", "listen", "connect", "config_file")
+ZENOH_KEYS = ("mode", "listen", "connect", "config_file", "multicast_scouting")
 # what the graph is built with: journaled at start, so a replay rebuilds the same graph
 ESTIMATOR_KEYS = ("estimator", "lag", "scenario")
 
@@ -89,6 +89,7 @@ class ServiceConfig:
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
     zenoh_config: str = ""                  # zenoh JSON5 file replacing the defaults
+    zenoh_multicast_scouting: bool = False  # UDP multicast discovery of peers (off: explicit endpoints only)
     warnings: tuple[str, ...] = field(default=(), compare=False)
 
     def __post_init__(self) -> None:
@@ -212,6 +213,12 @@ def _validate(c: ServiceConfig) -> None:
         raise ConfigError("journal path must not be empty")
 
 
+def zenoh_field(key: str) -> str:
+    """The ServiceConfig field of a ``[zenoh]`` key: ``listen`` -> ``zenoh_listen``,
+    ``config_file`` -> ``zenoh_config``."""
+    return "zenoh_config" if key == "config_file" else f"zenoh_{key}"
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> ServiceConfig:
     """Defaults, then the TOML file at ``path`` (if given), then ``overrides`` (CLI flags).
 
@@ -244,7 +251,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
             elif section == "zenoh" and isinstance(body, dict):
                 for k, v in body.items():
                     if k in ZENOH_KEYS:
-                        data[f"zenoh_{k}"] = v
+                        data[zenoh_field(k)] = v
                     else:
                         warnings.append(f"unknown key [zenoh].{k} ignored")
             else:
