@@ -52,11 +52,28 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return a - 2.0 * np.pi * np.floor((a + np.pi) / (2.0 * np.pi))
 
 
+#: sources x bearings evaluated at once by :func:`source_chi2`: its temporaries stay near
+#: 2 MB each however many bearings there are (245 hypotheses x 5000 bearings made ~60 MB
+#: of transient arrays, which showed as RSS spikes in a long-running service)
+CHI2_BLOCK = 1 << 18
+
+
 def source_chi2(s: np.ndarray, u: np.ndarray, m: np.ndarray, sigma: np.ndarray, loss: str = "none",
                 k: float = 3.0) -> np.ndarray:
     """chi^2 = 2 sum rho(z) of the bearings (u (K, 2), m (K,), sigma (K,)) at sources ``s``
-    (..., 2); broadcasts over leading axes of ``s``."""
+    (..., 2); broadcasts over leading axes of ``s``, evaluated in blocks of CHI2_BLOCK."""
     s = np.asarray(s, dtype=float)
+    per = max(1, CHI2_BLOCK // max(len(np.atleast_1d(m)), 1))
+    if s.ndim > 1 and s.size // 2 > per:
+        flat = s.reshape(-1, 2)
+        out = np.empty(len(flat))
+        for i in range(0, len(flat), per):
+            out[i:i + per] = _source_chi2(flat[i:i + per], u, m, sigma, loss, k)
+        return out.reshape(s.shape[:-1])
+    return _source_chi2(s, u, m, sigma, loss, k)
+
+
+def _source_chi2(s: np.ndarray, u, m, sigma, loss: str, k: float) -> np.ndarray:
     d = s[..., None, :] - u
     z = _wrap(np.arctan2(d[..., 1], d[..., 0]) - m) / sigma
     return 2.0 * np.sum(robust_loss(z, loss, k), axis=-1)

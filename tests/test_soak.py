@@ -8,9 +8,13 @@ CI: ~30 s; ``--nightly`` / ROBUSTLOC_NIGHTLY=1: 10 minutes.
 
 from __future__ import annotations
 
+import os
 import resource
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -35,7 +39,19 @@ def rss_mb() -> float:
 
 
 def test_soak_several_vehicles_full_rate(tmp_path, nightly):
-    duration = 600.0 if nightly else float(__import__("os").environ.get("SOAK_S", 30))
+    """The soak in a fresh interpreter: the RSS it bounds is the service's, not that of a
+    pytest process that has already run every test before it (whose heap, several hundred
+    MB by then, breathes by tens of MB as it is reused)."""
+    duration = 600.0 if nightly else float(os.environ.get("SOAK_S", 30))
+    code = (f"import sys, pathlib; sys.path.insert(0, {str(Path(__file__).parent)!r}); import test_soak; "
+            f"test_soak.soak(pathlib.Path({str(tmp_path)!r}), {duration!r})")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=duration + 180)
+    print(run.stdout)
+    assert run.returncode == 0, (run.stdout[-2000:], run.stderr[-4000:])
+    assert "soak " in run.stdout
+
+
+def soak(tmp_path: Path, duration: float) -> None:
     pair = open_zenoh_pair()
     config = ServiceConfig(vehicles=VEHICLES, max_steps=0, candidates=72, journal=str(tmp_path / "journal.db"))
     published: dict[tuple[int, float, float], float] = {}
