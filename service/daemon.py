@@ -406,7 +406,11 @@ class Service:
             core.reject(kind, str(exc))
 
     def _answer(self, core: ServiceCore, name: str, query: zenoh.Query, payload: bytes) -> None:
-        query.reply(keys.service_queryable(self.config.prefix, name), json.dumps(core.request(name, payload)).encode())
+        body = json.dumps(core.request(name, payload)).encode()
+        # read your writes: a state or health query sent after this reply sees the change
+        # (the snapshots are otherwise refreshed when the input queue is quiet)
+        self._refresh_snapshots()
+        query.reply(keys.service_queryable(self.config.prefix, name), body)
         query.drop()   # finalise now: the querier's get() returns at once, not when the object is freed
 
     def _link_counters(self) -> dict[str, int]:
