@@ -14,6 +14,9 @@ Rule names (:func:`parse_rule`), accepted alike by ``compare --strategies``,
   graph's source marginal, predicted one step) or ``lookahead`` (posterior criteria after
   :data:`LOOKAHEAD_HORIZON` bearings along a straight leg), and name ``d``, ``cond``,
   ``e`` or ``a`` (graphs.criteria). A rule name fixes the horizon.
+- ``paper-uncertainty-d``: the paper's rule as published (§3.2, eq. 15): O1 of U with
+  ``n_k = [sin m_k, -cos m_k, -rho_k, 1]``, i.e. unit, unscaled errors on each position
+  component, bearing and residual, greedy and never guarded (:data:`PAPER_UNSCALED`).
 - baselines ``random`` (uniform heading each step, from the caller's generator),
   ``straight`` (perpendicular to the vehicle's first bearing, clockwise) and ``circle``
   (constant turn rate ``r / rho`` from that heading; rho = ``Knowledge.reference_range``,
@@ -51,12 +54,19 @@ from robustloc.graphs.planner import PlannerState, plan_heading
 LOOKAHEAD_HORIZON = 20
 FAMILIES = ("identification", "uncertainty", "posterior", "lookahead")
 BASELINES = ("random", "straight", "circle")
+#: the paper's rule as published: uncertainty-d on the unscaled U of eq. 15, never guarded.
+#: Its U U^T = A^-1 J_x^T W J_x A^-1 with W = diag(|n_k|^2) = diag(1 + rho_k^2 + 1) (j_k is a
+#: unit vector), which is the scaled U of graphs.criteria with no motion noise,
+#: sigma_m = 1 and sigma_f^2 = 2: those are the planner settings below.
+PAPER_RULE = "paper-uncertainty-d"
+PAPER_UNSCALED = {"motion": MotionNoise(0.0, 0.0), "bearing_std": 1.0, "model_sigma": math.sqrt(2.0)}
 #: every rule of the default comparison, in the order tables and figures list them
 RULES: tuple[str, ...] = (
     "identification-d", "identification-e", "identification-cond",
     "uncertainty-d", "uncertainty-e", "uncertainty-cond",
     "posterior-d", "posterior-a", "posterior-e",
     "lookahead-d", "lookahead-a", "lookahead-e",
+    "paper-uncertainty-d",
     "random", "straight", "circle",
 )
 FALLBACK = "identification-d"
@@ -86,7 +96,7 @@ class Rule:
 
     @property
     def family(self) -> str:
-        """"identification" / "uncertainty" / "posterior" / "lookahead" / "baseline"."""
+        """"identification" / "uncertainty" / "posterior" / "lookahead" / "paper" / "baseline"."""
         return "baseline" if self.name in BASELINES else self.name.partition("-")[0]
 
     @property
@@ -99,6 +109,8 @@ class Rule:
         """The planner criterion (graphs.criteria.Criterion), None for a baseline."""
         if self.family == "baseline":
             return None
+        if self.name == PAPER_RULE:
+            return parse_criterion("uncertainty-d")
         fam, _, crit = self.name.partition("-")
         return parse_criterion(("posterior" if fam == "lookahead" else fam) + "-" + crit)
 
@@ -114,7 +126,7 @@ def canonical_rule_name(name) -> str:
     if not isinstance(name, str):
         raise InputError(f"rule name must be a string, got {name!r}")
     text = name.strip().lower()
-    if text in BASELINES:
+    if text in BASELINES or text == PAPER_RULE:
         return text
     fam, sep, crit = text.partition("-")
     if sep and fam in FAMILIES:
@@ -236,7 +248,7 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     if not usable_estimate(know):
         return Decision(wrap_angle(know.own_azimuth - math.pi / 2), math.nan, FALLBACK, "fallback-perpendicular")
     crit, mode = rule.criterion, "plan"
-    guarded = rule.guard and rule.family != "identification"
+    guarded = rule.guard and rule.family not in ("identification", "paper")
     joint = know.joint_cov if rule.needs_joint else None
     horizon = rule.horizon
     if rule.needs_joint and joint is None:
@@ -250,8 +262,11 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
         if joint is not None:
             for tgt in pending:
                 joint = predicted_update(joint, source, tgt, know.bearing_std)
-    state = PlannerState(positions, azimuths, source, know.current, know.step, know.motion, know.bearing_std,
-                         know.model_sigma, joint)
+    weights = {"motion": know.motion, "bearing_std": know.bearing_std, "model_sigma": know.model_sigma}
+    if rule.family == "paper":
+        weights = PAPER_UNSCALED
+    state = PlannerState(positions, azimuths, source, know.current, know.step, weights["motion"],
+                         weights["bearing_std"], weights["model_sigma"], joint)
     res = plan_heading(state, crit, candidates=rule.candidates, refine=rule.refine,
                        guard=TrapGuard() if guarded else TrapGuard.off(), horizon=horizon)
     if mode == "plan" and res.criterion.key != crit.key:
