@@ -5,8 +5,10 @@ simulated robot of :mod:`robustloc.sim.compare_run`, then writes to ``--out``:
 
 - ``runs.csv``: one row per (strategy, run, step) (columns: ``compare_run.COLUMNS``; m, rad);
   the same arguments give byte-identical files (explicit seeds, fixed merge order);
-- ``summary.json`` / ``summary.md`` and ``trajectories.png``, ``error.png``, ``crlb.png``:
-  statistics, the paper's claims checked and figures, from :mod:`robustloc.sim.report`.
+- ``summary.json`` / ``summary.md``: statistics, each strategy paired run by run against a
+  baseline (identification-d by default: every strategy gets the same noise in run i), and
+  the paper's claims checked, from :mod:`robustloc.sim.report`;
+- ``trajectories.png``, ``error.png``, ``paired.png``, ``crlb.png``: :mod:`robustloc.sim.plots`.
 
 This module is the runner and the CLI: configuration, the (parallel) runs, runs.csv,
 and the order in which the files are written.
@@ -33,7 +35,8 @@ from tqdm import tqdm
 
 from robustloc.errors import ConfigError
 from robustloc.sim.compare_run import COLUMNS, RunResult, RunSpec, simulate_run
-from robustloc.sim.report import markdown, summarise, write_figures
+from robustloc.sim.plots import write_figures
+from robustloc.sim.report import REFERENCE, arrays, markdown, summarise
 from robustloc.sim.scenarios import PRESETS, Scenario, load_scenario
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
@@ -55,6 +58,7 @@ class CompareConfig:
     jobs: int = 1
     guard: bool = True
     candidates: int = 360
+    baseline: str = REFERENCE
 
     def __post_init__(self) -> None:
         for name, lo in (("runs", 1), ("steps", 3), ("jobs", 1), ("candidates", 3)):
@@ -68,6 +72,8 @@ class CompareConfig:
         if not self.strategies:
             raise ConfigError("no strategy selected")
         parse_strategies(",".join(self.strategies))
+        if parse_strategies(self.baseline) != (self.baseline,):
+            raise ConfigError(f"baseline must be a canonical rule name, got {self.baseline!r}")
 
     def specs(self) -> list[RunSpec]:
         """Every (strategy, run) task, in merge order."""
@@ -154,16 +160,19 @@ def csv_text(results: list[RunResult]) -> str:
 def compare(scenario: str | Scenario = "paper-2016", *, runs: int = 200, steps: int | None = None,
             strategies: str | tuple[str, ...] | None = None, estimator: str = "graph", seed: int = 0,
             jobs: int = 1, out: str | Path = "out/compare", guard: bool = True, candidates: int = 360,
-            progress: bool = False, figures: bool = True, command: str | None = None) -> CompareResult:
+            progress: bool = False, figures: bool = True, command: str | None = None,
+            baseline: str = REFERENCE) -> CompareResult:
     """Run the comparison and write runs.csv, summary.json, summary.md and the figures to ``out``.
 
     ``scenario``: preset name, TOML path or Scenario; ``steps``: default the scenario's;
-    ``strategies``: "a,b" or a tuple (default all). Bad arguments raise ConfigError.
+    ``strategies``: "a,b" or a tuple (default all); ``baseline``: the rule every strategy is
+    paired against (skipped when it is not among the strategies). Bad arguments raise ConfigError.
     """
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     names = strategies if isinstance(strategies, tuple) else parse_strategies(strategies)
     config = CompareConfig(scenario=scn, strategies=names, runs=runs, steps=scn.steps if steps is None else steps,
-                           estimator=estimator, seed=seed, jobs=jobs, guard=guard, candidates=candidates)
+                           estimator=estimator, seed=seed, jobs=jobs, guard=guard, candidates=candidates,
+                           baseline=parse_strategies(baseline)[0])
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -177,11 +186,12 @@ def compare(scenario: str | Scenario = "paper-2016", *, runs: int = 200, steps: 
     summary = summarise(config, results, wall)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     cmd = command or (f"robustloc compare --scenario {scn.name} --runs {runs} --steps {config.steps} --jobs {jobs} "
-                      f"--estimator {estimator} --seed {seed} --out {out}")
+                      f"--estimator {estimator} --seed {seed}{'' if guard else ' --no-guard'} --out {out}")
     (out / "summary.md").write_text(markdown(summary, cmd), encoding="utf-8")
     figs: tuple[Path, ...] = ()
     if figures:
-        figs = write_figures(out, config, results, summary)
+        data = arrays(results, config.strategies, config.runs, config.steps)
+        figs = write_figures(out, config, data, summary, cmd)
     return CompareResult(out, csv_path, summary, wall, figs)
 
 
@@ -190,8 +200,13 @@ def compare(scenario: str | Scenario = "paper-2016", *, runs: int = 200, steps: 
 # ----------------------------------------------------------------------------------------------
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("compare", help="Monte Carlo comparison of design criteria (paper Fig. 1)",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "compare", help="Monte Carlo comparison of design criteria (paper Fig. 1)",
+        description=("Monte Carlo comparison of the decision rules on one scenario (Massein et al. 2016, "
+                     "§3.3, Fig. 1): every strategy drives the same simulated noise in run i, and each is "
+                     "compared run by run with a baseline (paired error ratio with a bootstrap 95 %% CI, "
+                     "win rate, Wilcoxon signed-rank test with Holm's adjustment across strategies). "
+                     "Writes runs.csv, summary.json, summary.md and the figures to --out."))
     p.add_argument("--scenario", default="paper-2016", help=f"preset ({', '.join(PRESETS)}) or a .toml file")
     p.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per strategy (default 200)")
     p.add_argument("--steps", type=int, default=None, help="steps per run (default: the scenario's, 120)")
@@ -201,7 +216,10 @@ def register(subparsers) -> None:
     p.add_argument("--estimator", default="graph", help="graph (GTSAM iSAM2, default) or implicit (pseudo-linear)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--candidates", type=int, default=360, help="candidate headings per plan (default 360)")
-    p.add_argument("--no-guard", action="store_true", help="turn the trap guard off (shows the greedy trap)")
+    p.add_argument("--baseline", default=REFERENCE,
+                   help=f"rule every strategy is paired against (default {REFERENCE}, the paper's classical design)")
+    p.add_argument("--no-guard", action="store_true",
+                   help="turn the trap guard off: the greedy criteria as published (line-of-sight trap visible)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -211,15 +229,16 @@ def run(args) -> int:
     strategies = parse_strategies(args.strategies)   # unknown name -> ConfigError before any work
     result = compare(args.scenario, runs=args.runs, steps=args.steps, strategies=strategies,
                      estimator=args.estimator, seed=args.seed, jobs=args.jobs, out=args.out,
-                     guard=not args.no_guard, candidates=args.candidates,
+                     guard=not args.no_guard, candidates=args.candidates, baseline=args.baseline,
                      progress=not args.quiet and sys.stderr.isatty(), figures=not args.no_figures,
                      command="robustloc compare " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["compare"] else None)
     if not args.quiet:
         print(f"wrote {result.csv_path.parent} in {result.wall_seconds:.1f} s")
-        c = result.summary["claims"].get("goal_30_percent")
+        c = result.summary["claims"].get("best_30_percent_lower")
         if c:
-            print(f"best uncertainty-aware: {c['best']} median error {c['median_error']} m vs identification-d "
-                  f"{c['identification_d']} m ({100 * c['reduction']:.1f} % lower), {c['divergent_runs']} divergent")
+            ci = ", ".join("–" if v is None else f"{v:.3f}" for v in c["median_ratio_ci"])
+            print(f"best uncertainty-aware rule: {c['best']}, paired median error ratio to {REFERENCE} "
+                  f"{c['median_ratio']:.3f} [95 % CI {ci}], {c['divergent_runs']} divergent: {c['result']}")
     return 0
 
 

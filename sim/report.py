@@ -1,4 +1,4 @@
-"""Statistics, summary files and figures of the criterion comparison (paper §3.3, Fig. 1).
+"""Statistics and summary files of the criterion comparison (paper §3.3, Fig. 1).
 
 From the per-run results of :mod:`robustloc.sim.compare_run` (errors and distances in m,
 headings in rad):
@@ -8,14 +8,16 @@ headings in rad):
   default) with bootstrap 95 % confidence intervals, ``divergent_runs`` (final error > 0.5 x
   the initial range, i.e. 0.5 m in paper-2016, or no estimate), mean final distance to the
   source, ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step, NEES of the estimator
-  against its own covariance, runtime per run; and the paper's qualitative claims checked as
-  numbers (:func:`claims`);
-- :func:`markdown` -> ``summary.md``;
-- :func:`write_figures` -> ``trajectories.png`` (Fig. 1a), ``error.png`` (Fig. 1b),
-  ``crlb.png`` (matplotlib, Agg backend).
+  against its own covariance, runtime per run, steps to reach 5 % and 2 % of the initial
+  range; ``paired``: per checkpoint, the statistics of the per-run error against the
+  baseline's in the same run (:func:`robustloc.sim.stats.paired_comparison`: median ratio,
+  median difference, win rate with paired bootstrap CIs, Wilcoxon signed-rank p, its Holm
+  adjustment over the strategies, and the verdict); and the paper's qualitative claims
+  checked on those numbers (:func:`claims`);
+- :func:`markdown` -> ``summary.md``.
 
-Bootstrap draws come from a generator seeded by the comparison's seed, so the same
-results give the same summary.
+Figures: :mod:`robustloc.sim.plots`. Bootstrap draws come from a generator seeded by the
+comparison's seed, so the same results give the same summary.
 """
 
 from __future__ import annotations
@@ -23,15 +25,20 @@ from __future__ import annotations
 import math
 import os
 import platform
-from pathlib import Path
 
 import numpy as np
 
 from robustloc.sim.compare_run import COLUMNS, RunResult
+from robustloc.sim.stats import bootstrap_ci, holm, paired_comparison, steps_to_accuracy, verdict
 from robustloc.sim.strategies import family
 
-BOOTSTRAP = 2000
 CHI2_2_95 = 5.991464547107979   # 95 % quantile of chi^2 with 2 dof
+#: significance level of every paired verdict (after Holm's adjustment over the strategies)
+ALPHA = 0.05
+#: accuracy levels of "steps to reach", as fractions of the initial range
+ACCURACY_LEVELS = (0.05, 0.02)
+#: the uncertainty-aware families (the paper's proposal and its extensions)
+AWARE_FAMILIES = ("uncertainty", "posterior", "lookahead", "paper")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -41,16 +48,6 @@ CHI2_2_95 = 5.991464547107979   # 95 % quantile of chi^2 with 2 dof
 def checkpoints(steps: int) -> tuple[int, int, int]:
     """Report steps: (steps/3, 2 steps/3, steps) rounded; (40, 80, 120) for 120 steps."""
     return (max(1, round(steps / 3)), max(1, round(2 * steps / 3)), steps)
-
-
-def bootstrap_ci(values: np.ndarray, stat, rng: np.random.Generator, n: int = BOOTSTRAP) -> tuple[float, float]:
-    """Percentile bootstrap 95 % CI of ``stat(values, axis=1)`` over resampled runs."""
-    x = np.asarray(values, dtype=float)
-    if x.size == 0:
-        return (math.nan, math.nan)
-    idx = rng.integers(0, x.size, size=(n, x.size))
-    s = stat(x[idx], axis=1)
-    return (float(np.percentile(s, 2.5)), float(np.percentile(s, 97.5)))
 
 
 def _p95(x, axis=None):
@@ -144,58 +141,126 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         entry["planner_errors"] = planner_errors[s]
         entry["runtime_per_run_s"] = _num(np.mean(seconds[s]))
         entry["cpu_per_run_s"] = _num(np.mean(cpu[s]))
+        entry["steps_to_accuracy"] = {}
+        for frac in ACCURACY_LEVELS:
+            reach = steps_to_accuracy(err, frac * initial_range)
+            entry["steps_to_accuracy"][str(frac)] = {
+                "level": _num(frac * initial_range), "median": _num(np.median(reach)),
+                "ci": [_num(v) for v in bootstrap_ci(reach, np.median, rng)],
+                "reached": _num(np.mean(np.isfinite(reach)))}
         per[s] = entry
+    baseline = getattr(config, "baseline", REFERENCE)
+    for s, block in paired_block(data, config.strategies, baseline, cps, rng).items():
+        per[s]["paired"] = block
     summary = {
         "scenario": scn.name, "estimator": config.estimator, "runs": config.runs, "steps": config.steps,
         "seed": config.seed, "jobs": config.jobs, "guard": config.guard, "candidates": config.candidates,
         "checkpoints": [str(c) for c in cps], "initial_range": initial_range, "divergence_threshold": threshold,
+        "baseline": baseline, "alpha": ALPHA, "accuracy_levels": list(ACCURACY_LEVELS),
         "wall_seconds": round(wall_seconds, 3),
         "cpu_seconds": round(sum(r.cpu_seconds for r in results), 3),
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
         "load_average_1min_at_end": round(os.getloadavg()[0], 2),
         "strategies": per,
     }
+    if baseline != REFERENCE and REFERENCE in data:
+        summary["paired_identification_d"] = paired_block(data, config.strategies, REFERENCE, cps[-1:], rng)
     summary["claims"] = claims(summary)
     return summary
 
 
+#: the paper's classical design, against which its claims are made
+REFERENCE = "identification-d"
+
+
+def _json_stats(stats: dict) -> dict:
+    return {k: ([_num(x) for x in v] if isinstance(v, tuple) else _num(v) if isinstance(v, float) else v)
+            for k, v in stats.items()}
+
+
+def paired_block(data, strategies, baseline: str, cps, rng: np.random.Generator) -> dict[str, dict[str, dict]]:
+    """strategy -> checkpoint -> paired statistics of its per-run errors against ``baseline``'s
+    (:func:`robustloc.sim.stats.paired_comparison`), with ``wilcoxon_p_holm`` (Holm over the
+    strategies compared at that checkpoint) and ``verdict`` ("lower" / "higher" / "not
+    significant" at :data:`ALPHA`); {} when the baseline was not run."""
+    if baseline not in data:
+        return {}
+    others = [s for s in strategies if s != baseline]
+    out: dict[str, dict[str, dict]] = {s: {} for s in others}
+    for cp in cps:
+        b = data[baseline]["error"][:, cp - 1]
+        raw = {s: paired_comparison(data[s]["error"][:, cp - 1], b, rng) for s in others}
+        for s, p_adj in zip(others, holm([raw[s]["wilcoxon_p"] for s in others])):
+            r = raw[s]
+            r["wilcoxon_p_holm"] = p_adj
+            r["verdict"] = verdict(r["median_ratio_ci"], p_adj, ALPHA)
+            out[s][str(cp)] = _json_stats(r)
+    return out
+
+
+def _versus_reference(summary: dict, name: str) -> dict | None:
+    """``name``'s paired statistics against identification-d at the last checkpoint, or None."""
+    last = summary["checkpoints"][-1]
+    if summary.get("baseline") == REFERENCE:
+        return summary["strategies"].get(name, {}).get("paired", {}).get(last)
+    return summary.get("paired_identification_d", {}).get(name, {}).get(last)
+
+
+def _result(holds: bool, significant_other_way: bool = False) -> str:
+    return "holds" if holds else ("does not hold" if significant_other_way else "not significant")
+
+
 def claims(summary: dict) -> dict:
-    """The paper's qualitative claims and the project goal, checked on the summary numbers.
+    """The paper's qualitative claims (§3.3, Fig. 1), checked on the summary numbers.
+
+    Each claim has ``result`` "holds", "not significant" or "does not hold" (and ``holds``):
 
     - circle: identification-d's final distance within 0.8..1.2 x the initial range;
-    - spiral: uncertainty-d / posterior-d end below 0.8 x the initial range;
-    - paper error claim: uncertainty-d's final median error below identification-d's;
-    - goal: the best uncertainty-aware strategy (uncertainty-*, posterior-*, lookahead-*) by final median
-      error is >= 30 % below identification-d with zero divergent runs.
+    - spiral: uncertainty-d / posterior-d / paper-uncertainty-d end closer than 0.8 x the
+      initial range (the upper end of the 95 % CI of the mean final distance);
+    - error: uncertainty-d / paper-uncertainty-d localise better than identification-d at the
+      last step: the paired verdict is "lower" (CI of the median per-run ratio below 1 and
+      Holm-adjusted Wilcoxon p < ALPHA); "does not hold" when it is significantly "higher";
+    - 30 % lower: the best uncertainty-aware rule (fewest divergent runs, then the smallest
+      median ratio) has the upper end of its ratio CI at or below 0.70, a "lower" verdict
+      and no divergent run. Choosing the best and then testing it is covered by Holm's
+      adjustment over every strategy.
     """
     per = summary["strategies"]
-    last = summary["checkpoints"][-1]
+    initial = summary["initial_range"]
     out: dict = {}
-
-    def ratio(name):
-        return per[name]["final_distance_ratio"] if name in per else None
-
-    if "identification-d" in per:
-        r = ratio("identification-d")
-        out["identification_d_circles"] = {"final_distance_ratio": r, "holds": r is not None and 0.8 <= r <= 1.2}
-    for name in ("uncertainty-d", "posterior-d"):
+    if REFERENCE in per:
+        r = per[REFERENCE]["final_distance_ratio"]
+        ok = r is not None and 0.8 <= r <= 1.2
+        out["identification_d_circles"] = {"final_distance_ratio": r, "holds": ok, "result": _result(ok, True)}
+    for name in ("uncertainty-d", "posterior-d", "paper-uncertainty-d"):
         if name in per:
-            r = ratio(name)
-            out[f"{name.replace('-', '_')}_spirals_in"] = {"final_distance_ratio": r, "holds": r is not None and r < 0.8}
-    ref = per.get("identification-d", {}).get("median_error", {}).get(last)
-    if ref is not None and "uncertainty-d" in per:
-        u = per["uncertainty-d"]["median_error"][last]
-        out["uncertainty_d_beats_identification_d"] = {"median_error": u, "identification_d": ref,
-                                                       "holds": u is not None and u < ref}
-    aware = [s for s in per if per[s]["family"] in ("uncertainty", "posterior", "lookahead")
-             and per[s]["median_error"][last] is not None]
-    if ref is not None and aware:
-        best = min(aware, key=lambda s: (per[s]["divergent_runs"], per[s]["median_error"][last]))
-        m = per[best]["median_error"][last]
-        reduction = 1.0 - m / ref
-        out["goal_30_percent"] = {"best": best, "median_error": m, "identification_d": ref,
-                                  "reduction": round(reduction, 4), "divergent_runs": per[best]["divergent_runs"],
-                                  "holds": reduction >= 0.30 and per[best]["divergent_runs"] == 0}
+            e = per[name]
+            hi = e["final_distance_ci"][1]
+            hi = None if hi is None else hi / initial
+            ok = hi is not None and hi < 0.8
+            lo = e["final_distance_ci"][0]
+            out[f"{name.replace('-', '_')}_spirals_in"] = {
+                "final_distance_ratio": e["final_distance_ratio"], "ci_high": _num(hi) if hi is not None else None,
+                "holds": ok, "result": _result(ok, lo is not None and lo / initial >= 0.8)}
+    for name in ("uncertainty-d", "paper-uncertainty-d"):
+        p = _versus_reference(summary, name)
+        if p is not None:
+            ok = p["verdict"] == "lower"
+            out[f"{name.replace('-', '_')}_beats_identification_d"] = {
+                "median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
+                "wilcoxon_p_holm": p["wilcoxon_p_holm"], "win_rate": p["win_rate"],
+                "holds": ok, "result": _result(ok, p["verdict"] == "higher")}
+    aware = [(s, _versus_reference(summary, s)) for s in per if per[s]["family"] in AWARE_FAMILIES]
+    aware = [(s, p) for s, p in aware if p is not None and p["median_ratio"] is not None]
+    if aware:
+        best, p = min(aware, key=lambda sp: (per[sp[0]]["divergent_runs"], sp[1]["median_ratio"]))
+        hi = p["median_ratio_ci"][1]
+        ok = p["verdict"] == "lower" and hi is not None and hi <= 0.70 and per[best]["divergent_runs"] == 0
+        out["best_30_percent_lower"] = {
+            "best": best, "median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
+            "wilcoxon_p_holm": p["wilcoxon_p_holm"], "divergent_runs": per[best]["divergent_runs"],
+            "holds": ok, "result": _result(ok, p["median_ratio"] > 0.70)}
     return out
 
 
@@ -207,214 +272,121 @@ def _f(v, nd=4):
     return "–" if v is None else f"{v:.{nd}f}"
 
 
+def _ci(v, ci, nd=4):
+    return f"{_f(v, nd)} [{_f(ci[0], nd)}, {_f(ci[1], nd)}]"
+
+
+def _p(v):
+    return "–" if v is None else (f"{v:.2g}" if v >= 1e-4 else "< 1e-4")
+
+
+def _steps(v, steps):
+    return f"> {steps}" if v is None else f"{v:.0f}"
+
+
 def markdown(summary: dict, command: str) -> str:
     """summary.md text."""
     cps = summary["checkpoints"]
     last = cps[-1]
     per = summary["strategies"]
+    steps = summary["steps"]
+    baseline = summary.get("baseline", REFERENCE)
     lines = [f"# Criterion comparison — {summary['scenario']}, {summary['estimator']} estimator", "",
              f"Command: `{command}`", "",
-             f"{summary['runs']} runs x {summary['steps']} steps per strategy, seed {summary['seed']}, "
-             f"trap guard {'on' if summary['guard'] else 'off'} for the uncertainty/posterior families, "
-             f"{summary['candidates']} candidate headings (+ local refinement).", "",
-             f"**Measured wall time: {summary['wall_seconds']:.1f} s** with {summary['jobs']} job(s) on "
-             f"{summary['machine']} (shared machine, 1-min load average {summary['load_average_1min_at_end']} at the end; "
-             f"times are indicative). CPU time of the runs: "
-             f"{summary['cpu_seconds']:.1f} s, i.e. {summary['cpu_seconds'] / max(summary['jobs'], 1):.1f} s of wall "
-             f"time on {summary['jobs']} free core(s). Issue target for the full default comparison (all "
-             f"strategies, 200 runs, 120 steps, graph estimator, 2 cores): <= 600 s.", "",
-             f"Errors in m (initial range {summary['initial_range']:.3g} m). Divergent = final error > "
-             f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: bootstrap 95 % CI over runs.", "",
+             (f"{summary['runs']} runs x {summary['steps']} steps per strategy, seed {summary['seed']}, "
+              f"trap guard {'on' if summary['guard'] else 'off'} for the uncertainty/posterior/lookahead families "
+              f"(identification-* and paper-uncertainty-d are never guarded), "
+              f"{summary['candidates']} candidate headings (+ local refinement). Run i draws the same motion and "
+              f"bearing noise for every strategy."), "",
+             (f"Measured wall time {summary['wall_seconds']:.1f} s with {summary['jobs']} job(s) on "
+              f"{summary['machine']} (1-min load average {summary['load_average_1min_at_end']} at the end; "
+              f"CPU time of the runs {summary['cpu_seconds']:.1f} s)."), "",
+             (f"Errors in m (initial range {summary['initial_range']:.3g} m). Divergent = final error > "
+              f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: bootstrap 95 % CI over runs."), "",
              "| strategy | " + " | ".join(f"median err @{c}" for c in cps) + f" | mean err @{last} | p95 err @{last} "
-             "| divergent | final dist | RMSE/√trCRLB | NEES (2 ideal) | s/run |",
+             "| divergent | final dist / initial | RMSE/√trCRLB | NEES (2 ideal) | s/run |",
              "|---|" + "---|" * (len(cps) + 7)]
     for s, e in per.items():
-        med = [f"{_f(e['median_error'][c])} [{_f(e['median_error_ci'][c][0])}, {_f(e['median_error_ci'][c][1])}]"
-               for c in cps]
+        med = [_ci(e["median_error"][c], e["median_error_ci"][c]) for c in cps]
         lines.append(f"| {s} | " + " | ".join(med) + f" | {_f(e['mean_error'][last])} | {_f(e['p95_error'][last])} | "
-                     f"{e['divergent_runs']} | {_f(e['final_distance'], 3)} | {_f(e['crlb_ratio'], 2)} | "
+                     f"{e['divergent_runs']} | {_f(e['final_distance_ratio'], 3)} | {_f(e['crlb_ratio'], 2)} | "
                      f"{_f(e['nees'], 2)} | {_f(e['runtime_per_run_s'], 3)} |")
     crashed = [(s, e) for s, e in per.items() if e["estimator_exceptions"]]
     if crashed:
         lines += ["", "**Estimator exceptions** (the run drove on blind after the exception and counts as divergent):", ""]
         for s, e in crashed:
             lines.append(f"- {s}: {e['estimator_exceptions']} run(s), e.g. {e['estimator_exception_examples'][0]}")
+    paired = [s for s in per if per[s].get("paired")]
+    if paired:
+        levels = summary["accuracy_levels"]
+        lvl = [f"{per[paired[0]]['steps_to_accuracy'][str(a)]['level']:.3g} m" for a in levels]
+        lines += ["", f"## Paired against {baseline}", "",
+                  (f"Each run gives a pair (strategy, {baseline}) under the same noise. Ratio = the per-run error "
+                   f"ratio e / e({baseline}) (a run without an estimate has an infinite error); its median over "
+                   "runs with a paired bootstrap 95 % CI (runs resampled as pairs). Difference = e − e(baseline), m. "
+                   "Win = fraction of runs with the smaller error (ties half). p = two-sided Wilcoxon signed-rank "
+                   f"test of the log ratios, Holm-adjusted over the {len(paired)} strategies at each checkpoint. "
+                   f"Verdict: **lower** / **higher** only when the CI excludes 1 *and* p (Holm) < {summary['alpha']}; "
+                   "otherwise *not significant*. Steps to reach = median first step from which the error stays at "
+                   "or below the level (95 % CI; > steps: not reached by the median run)."), "",
+                  "| strategy | " + " | ".join(f"ratio @{c}" for c in cps[:-1]) + f" | ratio @{last} [CI] "
+                  f"| difference @{last}, m [CI] | win @{last} [CI] | p (Holm) @{last} | verdict @{last} | "
+                  + " | ".join(f"steps to {x} [CI]" for x in lvl) + " |",
+                  "|---|" + "---|" * (len(cps) + 4 + len(levels))]
+        base_steps = per[baseline]["steps_to_accuracy"] if baseline in per else None
+        if base_steps is not None:
+            cells = ["1", ] * (len(cps) - 1) + ["1 (baseline)", "0", "–", "–", "–"]
+            cells += [f"{_steps(base_steps[str(a)]['median'], steps)} [{_steps(base_steps[str(a)]['ci'][0], steps)}, "
+                      f"{_steps(base_steps[str(a)]['ci'][1], steps)}]" for a in levels]
+            lines.append(f"| {baseline} | " + " | ".join(cells) + " |")
+        for s in paired:
+            pb = per[s]["paired"]
+            q = pb[last]
+            v = q["verdict"]
+            cells = [_f(pb[c]["median_ratio"], 3) for c in cps[:-1]]
+            cells += [_ci(q["median_ratio"], q["median_ratio_ci"], 3), _ci(q["median_difference"],
+                      q["median_difference_ci"], 4), _ci(q["win_rate"], q["win_rate_ci"], 2),
+                      _p(q["wilcoxon_p_holm"]), f"**{v}**" if v != "not significant" else v]
+            st = per[s]["steps_to_accuracy"]
+            cells += [f"{_steps(st[str(a)]['median'], steps)} [{_steps(st[str(a)]['ci'][0], steps)}, "
+                      f"{_steps(st[str(a)]['ci'][1], steps)}]" for a in levels]
+            lines.append(f"| {s} | " + " | ".join(cells) + " |")
     lines += ["", "## The paper's claims, checked", ""]
     c = summary["claims"]
 
-    def verdict(ok):
-        return "**holds**" if ok else "**does not hold**"
+    def word(x):
+        return f"**{x['result']}**"
 
     if "identification_d_circles" in c:
         x = c["identification_d_circles"]
         lines.append(f"- identification-d circles the source (final distance {_f(x['final_distance_ratio'], 2)} x the "
-                     f"initial range; circle = within 0.8–1.2): {verdict(x['holds'])}.")
-    for name in ("uncertainty-d", "posterior-d"):
+                     f"initial range; circle = within 0.8–1.2): {word(x)}.")
+    for name in ("uncertainty-d", "posterior-d", "paper-uncertainty-d"):
         key = f"{name.replace('-', '_')}_spirals_in"
         if key in c:
             x = c[key]
             lines.append(f"- {name} closes in / spirals toward the source (final distance "
-                         f"{_f(x['final_distance_ratio'], 2)} x initial; spiral = below 0.8): {verdict(x['holds'])}.")
-    if "uncertainty_d_beats_identification_d" in c:
-        x = c["uncertainty_d_beats_identification_d"]
-        lines.append(f"- uncertainty-d localises better than identification-d at step {last} (median error "
-                     f"{_f(x['median_error'])} vs {_f(x['identification_d'])} m): {verdict(x['holds'])}.")
-    if "goal_30_percent" in c:
-        x = c["goal_30_percent"]
-        lines.append(f"- Project goal (best uncertainty-aware strategy >= 30 % below identification-d at step {last}, "
-                     f"zero divergent runs): best is {x['best']} with median error {_f(x['median_error'])} m vs "
-                     f"{_f(x['identification_d'])} m, a {100 * x['reduction']:.1f} % reduction, "
-                     f"{x['divergent_runs']} divergent run(s): {verdict(x['holds'])}.")
-    lines += ["", "NEES is the estimator's normalised estimation error squared against its own source "
-              "covariance at the last step (mean over runs; 2 = consistent; 'inside 95 %' in summary.json). "
-              "The CRLB is the Gaussian-equivalent bound J = Σ g gᵀ/σ_m² at the true source over the true "
-              "positions (σ_m = bound/√3); the bearing noise is bounded-uniform, so ratios near or below 1 are "
-              "possible.", ""]
+                         f"{_f(x['final_distance_ratio'], 2)} x initial, CI upper end {_f(x['ci_high'], 2)}; "
+                         f"spiral = upper end below 0.8): {word(x)}.")
+    for name in ("uncertainty-d", "paper-uncertainty-d"):
+        key = f"{name.replace('-', '_')}_beats_identification_d"
+        if key in c:
+            x = c[key]
+            lines.append(f"- {name} localises better than identification-d at step {last} (paired median ratio "
+                         f"{_ci(x['median_ratio'], x['median_ratio_ci'], 3)}, win rate {_f(x['win_rate'], 2)}, "
+                         f"p (Holm) {_p(x['wilcoxon_p_holm'])}): {word(x)}.")
+    if "best_30_percent_lower" in c:
+        x = c["best_30_percent_lower"]
+        lines.append(f"- The best uncertainty-aware rule localises at least 30 % better than identification-d at "
+                     f"step {last} with no divergent run (upper end of the ratio CI at or below 0.70): best is "
+                     f"{x['best']}, paired median ratio {_ci(x['median_ratio'], x['median_ratio_ci'], 3)}, "
+                     f"p (Holm) {_p(x['wilcoxon_p_holm'])}, {x['divergent_runs']} divergent run(s): {word(x)}.")
+    lines += ["", ("The confidence intervals are over this seed's runs. Another `--seed` draws other noise; "
+                   "the medians then move by about the width of these intervals, so compare rules by their paired "
+                   "ratios (which share the noise), not by medians across seeds."), "",
+              ("NEES is the estimator's normalised estimation error squared against its own source "
+               "covariance at the last step (mean over runs; 2 = consistent; 'inside 95 %' in summary.json). "
+               "The CRLB is the Gaussian-equivalent bound J = Σ g gᵀ/σ_m² at the true source over the true "
+               "positions (σ_m = bound/√3); the bearing noise is bounded-uniform, so ratios near or below 1 are "
+               "possible."), ""]
     return "\n".join(lines)
-
-
-# ----------------------------------------------------------------------------------------------
-# Figures
-# ----------------------------------------------------------------------------------------------
-# matplotlib is imported only when figures are drawn: ``--no-figures`` and every other
-# ``robustloc`` command (which all import this module through the CLI) never load it, and
-# the Agg backend is chosen before pyplot is first imported.
-
-_FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens",
-                   "lookahead": "Purples", "baseline": "Greys"}
-_STYLES = ("-", "--", ":")
-#: strategies whose inter-quartile band is drawn when many are plotted (the paper's pair + ours)
-_BANDED = ("identification-d", "uncertainty-d", "posterior-d", "lookahead-d")
-
-
-def _colours(strategies) -> dict[str, tuple]:
-    import matplotlib
-
-    out, count = {}, {}
-    for s in strategies:
-        f = family(s)
-        i = count.get(f, 0)
-        count[f] = i + 1
-        cmap = matplotlib.colormaps[_FAMILY_COLOURS[f]]
-        out[s] = (cmap(0.9 - 0.22 * i), _STYLES[i % 3])
-    return out
-
-
-def write_figures(out: Path, config, results, summary) -> tuple[Path, ...]:
-    """Write the three PNGs into ``out``; returns their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    data = arrays(results, config.strategies, config.runs, config.steps)
-    scn = config.scenario
-    src, start = scn.source_array, scn.start_array
-    colours = _colours(config.strategies)
-    title = (f"{scn.name}, {config.estimator} estimator, {config.runs} runs x {config.steps} steps"
-             f"{'' if config.guard else ', trap guard off'}")
-    steps = np.arange(1, config.steps + 1)
-    paths = []
-
-    # -- trajectories --------------------------------------------------------------------
-    n = len(config.strategies)
-    ncols = min(4, n)
-    nrows = math.ceil(n / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 3.5 * nrows + 0.6), sharex=True, sharey=True,
-                             squeeze=False)
-    xs = np.concatenate([data[s]["robot_x"].ravel() for s in config.strategies] + [[src[0], start[0]]])
-    ys = np.concatenate([data[s]["robot_y"].ravel() for s in config.strategies] + [[src[1], start[1]]])
-    lo_x, hi_x = np.nanpercentile(xs, [0.5, 99.5])
-    lo_y, hi_y = np.nanpercentile(ys, [0.5, 99.5])
-    half = 0.54 * max(hi_x - lo_x, hi_y - lo_y, 1e-9)     # equal spans on both axes
-    cx, cy = 0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y)
-    for ax, s in zip(axes.flat, config.strategies):
-        d = data[s]
-        # axes: x north (horizontal), y east (vertical) as in the paper's (x, y)
-        px = np.column_stack([np.full(config.runs, start[0]), d["robot_x"]])
-        py = np.column_stack([np.full(config.runs, start[1]), d["robot_y"]])
-        c, _ls = colours[s]
-        alpha = max(0.03, min(0.3, 6.0 / config.runs))
-        for i in range(config.runs):
-            ax.plot(px[i], py[i], color=c, lw=0.6, alpha=alpha)
-        final = np.where(np.isfinite(d["error"][:, -1]), d["error"][:, -1], np.inf)
-        rep = int(np.argsort(final, kind="stable")[config.runs // 2])
-        ax.plot(px[rep], py[rep], color="black", lw=1.8, label=f"median-error run ({rep})")
-        ax.plot(*src, marker="*", ms=13, color="crimson", ls="none", label="source x*")
-        ax.plot(*start, marker="o", ms=6, color="black", mfc="white", ls="none", label="start u1")
-        e = summary["strategies"][s]
-        ax.set_title(f"{s}\nfinal dist {e['final_distance']:.2f} m, {e['divergent_runs']} divergent", fontsize=9)
-        ax.set_xlim(cx - half, cx + half)
-        ax.set_ylim(cy - half, cy + half)
-        ax.set_aspect("equal", adjustable="box")
-        ax.grid(alpha=0.3)
-    for ax in axes.flat[n:]:
-        ax.set_visible(False)
-    for ax in axes[-1]:
-        ax.set_xlabel("x (north), m")
-    for ax in axes[:, 0]:
-        ax.set_ylabel("y (east), m")
-    axes.flat[0].legend(fontsize=7, loc="best")
-    fig.suptitle(f"Robot trajectories (paper Fig. 1a) — {title}", fontsize=11)
-    fig.tight_layout()
-    p = out / "trajectories.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
-
-    # -- error vs step -------------------------------------------------------------------
-    fig, ax = plt.subplots(figsize=(9, 5.5))
-    for s in config.strategies:
-        err = data[s]["error"]
-        e = np.where(np.isfinite(err), err, np.inf)
-        med = np.median(e, axis=0)
-        q1, q3 = np.percentile(e, [25, 75], axis=0)
-        c, ls = colours[s]
-        ax.plot(steps, np.where(np.isfinite(med), med, np.nan), color=c, ls=ls, lw=1.8, label=s)
-        if s in _BANDED or len(config.strategies) <= 4:
-            ax.fill_between(steps, np.where(np.isfinite(q1), q1, np.nan), np.where(np.isfinite(q3), q3, np.nan),
-                            color=c, alpha=0.15, lw=0, label=f"{s} IQR")
-    ax.set_yscale("log")
-    ax.set_xlabel("step k (bearings taken: k + 1)")
-    ax.set_ylabel("source error ‖x* − x̂‖, m")
-    ax.set_title(f"Source error: median (lines) and inter-quartile band (paper Fig. 1b)\n{title}", fontsize=10)
-    ax.grid(which="both", alpha=0.3)
-    ax.legend(fontsize=8, ncol=2, loc="upper right")
-    fig.tight_layout()
-    p = out / "error.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
-
-    # -- CRLB ------------------------------------------------------------------------------
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 5.2))
-    for s in config.strategies:
-        crlb = data[s]["crlb"]
-        err = data[s]["error"]
-        c, ls = colours[s]
-        med = np.median(np.where(np.isfinite(crlb), crlb, np.inf), axis=0)
-        a1.plot(steps, np.where(np.isfinite(med), med, np.nan), color=c, ls=ls, lw=1.6, label=s)
-        ok = np.isfinite(crlb) & np.isfinite(err)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            rmse = np.sqrt(np.sum(np.where(ok, err, 0.0) ** 2, axis=0) / ok.sum(axis=0))
-            bound = np.sqrt(np.sum(np.where(ok, crlb, 0.0) ** 2, axis=0) / ok.sum(axis=0))
-            a2.plot(steps, rmse / bound, color=c, ls=ls, lw=1.6, label=s)
-    a1.set_yscale("log")
-    a1.set_xlabel("step k")
-    a1.set_ylabel("√tr(CRLB) of the driven path, m")
-    a1.set_title("Cramér–Rao bound at the true source (median over runs)", fontsize=10)
-    a2.axhline(1.0, color="black", lw=0.8)
-    a2.set_yscale("log")
-    a2.set_xlabel("step k")
-    a2.set_ylabel("RMSE / √mean tr(CRLB)  (1 = efficient)")
-    a2.set_title("Efficiency of the estimate", fontsize=10)
-    for a in (a1, a2):
-        a.grid(which="both", alpha=0.3)
-    a1.legend(fontsize=8, ncol=2)
-    fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
-    p = out / "crlb.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
-    return tuple(paths)

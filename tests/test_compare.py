@@ -1,4 +1,4 @@
-"""The criterion comparison harness (issue 3): outputs, determinism, CRLB, CLI errors."""
+"""The criterion comparison harness: outputs, determinism, CRLB, paired claims, figures, CLI errors."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ from robustloc.cli import main as cli_main
 from robustloc.errors import ConfigError
 from robustloc.sim.compare import compare
 from robustloc.sim.compare_run import COLUMNS, RunSpec, crlb_of_path, crlb_sqrt_trace, simulate_run
-from robustloc.sim.report import bootstrap_ci, checkpoints
+from robustloc.sim.report import checkpoints
+from robustloc.sim.stats import bootstrap_ci
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
@@ -41,14 +42,15 @@ def test_harness_three_runs_ten_steps_writes_every_output(small_run):
         if r["step"] == "10":
             err = math.hypot(float(r["est_x"]) - float(r["true_x"]), float(r["est_y"]) - float(r["true_y"]))
             assert float(r["error"]) == pytest.approx(err, rel=1e-8)
-    for name in ("trajectories.png", "error.png", "crlb.png"):
+    for name in ("trajectories.png", "error.png", "paired.png", "crlb.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     md = (out / "summary.md").read_text()
-    assert "Measured wall time" in md and "identification-d circles" in md
+    assert "Measured wall time" in md and "identification-d circles" in md and "Paired against identification-d" in md
+    assert "issue" not in md.lower() and "goal" not in md.lower()
 
 
-def test_summary_json_has_the_issue_keys(small_run):
+def test_summary_json_has_the_documented_keys(small_run):
     summary = json.loads((small_run.out / "summary.json").read_text())
     assert set(summary["strategies"]) == set(STRATEGIES)
     cps = [str(c) for c in checkpoints(10)]
@@ -60,7 +62,7 @@ def test_summary_json_has_the_issue_keys(small_run):
         lo, hi = entry["median_error_ci"][cps[-1]]
         assert lo <= entry["median_error"][cps[-1]] <= hi
     assert summary["wall_seconds"] > 0
-    assert "goal_30_percent" in summary["claims"]
+    assert "best_30_percent_lower" in summary["claims"]
 
 
 def test_checkpoints_default_are_paper_steps():

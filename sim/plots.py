@@ -1,0 +1,298 @@
+"""Figures of the criterion comparison and the demo (matplotlib, Agg backend).
+
+One map convention for every plan view, as a map: east (world y) to the right, north
+(world x) up, equal scales (:func:`map_axes`; DESIGN §2 frames: x north, y east).
+
+- ``trajectories.png`` (paper Fig. 1a): one panel per strategy, every run's path, the
+  median-error run in black; every panel shows the source and the start;
+- ``error.png`` (paper Fig. 1b): source error against step, small multiples by family,
+  each panel with the baseline's median and inter-quartile band;
+- ``paired.png``: the per-run error ratio to the baseline at each checkpoint (median with
+  its paired bootstrap 95 % CI), filled where the difference is significant;
+- ``crlb.png``: the Cramér–Rao bound of the driven paths and RMSE / √tr CRLB.
+
+Each figure names the command that produced it and the date. matplotlib is imported only
+when a figure is drawn: ``--no-figures`` and every other ``robustloc`` command never load it.
+"""
+
+from __future__ import annotations
+
+import datetime
+import math
+from pathlib import Path
+
+import numpy as np
+
+from robustloc.sim.strategies import family
+
+_FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens",
+                   "lookahead": "Purples", "paper": "Reds", "baseline": "Greys"}
+_FAMILY_ORDER = ("identification", "uncertainty", "posterior", "lookahead", "paper", "baseline")
+_STYLES = ("-", "--", ":")
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def map_xy(points) -> tuple[np.ndarray, np.ndarray]:
+    """World (north x, east y) points (..., 2) -> plot coordinates (east, north)."""
+    p = np.asarray(points, dtype=float)
+    return p[..., 1], p[..., 0]
+
+
+def map_axes(ax, xlabel: bool = True, ylabel: bool = True) -> None:
+    """Label a plan view as a map (east right, north up) with equal scales."""
+    if xlabel:
+        ax.set_xlabel("east (world y), m →")
+    if ylabel:
+        ax.set_ylabel("north (world x), m ↑")
+    ax.set_aspect("equal", adjustable="box")
+
+
+def map_limits(east, north, keep, margin: float = 0.06) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Equal-span (x, y) plot limits covering the 0.5-99.5 % percentiles of the paths
+    (``east``, ``north`` arrays, nan ignored) and every point of ``keep`` ((P, 2) plot
+    coordinates, e.g. the source and the start) with a ``margin`` fraction around them."""
+    k = np.asarray(keep, dtype=float).reshape(-1, 2)
+    xs = np.concatenate([np.ravel(east)[np.isfinite(np.ravel(east))], k[:, 0]])
+    ys = np.concatenate([np.ravel(north)[np.isfinite(np.ravel(north))], k[:, 1]])
+    lo_x, hi_x = np.percentile(xs, [0.5, 99.5])
+    lo_y, hi_y = np.percentile(ys, [0.5, 99.5])
+    lo_x, hi_x = min(lo_x, k[:, 0].min()), max(hi_x, k[:, 0].max())
+    lo_y, hi_y = min(lo_y, k[:, 1].min()), max(hi_y, k[:, 1].max())
+    half = (0.5 + margin) * max(hi_x - lo_x, hi_y - lo_y, 1e-9)
+    cx, cy = 0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y)
+    return (cx - half, cx + half), (cy - half, cy + half)
+
+
+def stamp(fig, command: str | None) -> None:
+    """The command that produced the figure and today's date, bottom left."""
+    text = f"{command or 'robustloc compare'}  ·  {datetime.date.today().isoformat()}"
+    fig.text(0.005, 0.003, text, fontsize=6.5, color="0.35", ha="left", va="bottom")
+
+
+def colours(strategies) -> dict[str, tuple]:
+    """strategy -> (colour, line style): one colour map per family, darker first."""
+    import matplotlib
+
+    out, count = {}, {}
+    for s in strategies:
+        f = family(s)
+        i = count.get(f, 0)
+        count[f] = i + 1
+        out[s] = (matplotlib.colormaps[_FAMILY_COLOURS[f]](0.9 - 0.22 * i), _STYLES[i % 3])
+    return out
+
+
+def _title(config) -> str:
+    return (f"{config.scenario.name}, {config.estimator} estimator, {config.runs} runs x {config.steps} steps, "
+            f"seed {config.seed}{'' if config.guard else ', trap guard off'}")
+
+
+def _finite_or_nan(a):
+    return np.where(np.isfinite(a), a, np.nan)
+
+
+# ----------------------------------------------------------------------------------------------
+# The figures (each returns a matplotlib Figure; write_figures saves and closes them)
+# ----------------------------------------------------------------------------------------------
+
+def trajectories_figure(config, data, summary, command=None):
+    """Paper Fig. 1a: each strategy's paths in a map view; the source and start in every panel."""
+    plt = _pyplot()
+    scn = config.scenario
+    src_e, src_n = map_xy(scn.source_array)
+    st_e, st_n = map_xy(scn.start_array)
+    strategies = config.strategies
+    n = len(strategies)
+    ncols = min(4, n)
+    nrows = math.ceil(n / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.5 * ncols, 3.5 * nrows + 0.8), sharex=True, sharey=True,
+                             squeeze=False)
+    east = np.concatenate([data[s]["robot_y"].ravel() for s in strategies])
+    north = np.concatenate([data[s]["robot_x"].ravel() for s in strategies])
+    xlim, ylim = map_limits(east, north, [(src_e, src_n), (st_e, st_n)])
+    col = colours(strategies)
+    alpha = max(0.03, min(0.3, 6.0 / config.runs))
+    for ax, s in zip(axes.flat, strategies):
+        d = data[s]
+        pe = np.column_stack([np.full(config.runs, st_e), d["robot_y"]])
+        pn = np.column_stack([np.full(config.runs, st_n), d["robot_x"]])
+        c, _ls = col[s]
+        for i in range(config.runs):
+            ax.plot(pe[i], pn[i], color=c, lw=0.6, alpha=alpha)
+        final = np.where(np.isfinite(d["error"][:, -1]), d["error"][:, -1], np.inf)
+        rep = int(np.argsort(final, kind="stable")[config.runs // 2])
+        ax.plot(pe[rep], pn[rep], color="black", lw=1.6, label="median-error run")
+        ax.plot(src_e, src_n, marker="*", ms=13, color="crimson", ls="none", label="source x*", zorder=5)
+        ax.plot(st_e, st_n, marker="o", ms=6, color="black", mfc="white", ls="none", label="start u₁", zorder=5)
+        e = summary["strategies"][s]
+        ratio = e["final_distance_ratio"]
+        ax.set_title(f"{s}\nfinal range / initial {'–' if ratio is None else f'{ratio:.2f}'}, "
+                     f"{e['divergent_runs']} divergent", fontsize=9)
+        ax.set_xlim(*xlim)
+        ax.set_ylim(*ylim)
+        map_axes(ax, xlabel=False, ylabel=False)
+        ax.grid(alpha=0.3)
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        map_axes(ax, ylabel=False)
+    for ax in axes[:, 0]:
+        map_axes(ax, xlabel=False)
+    axes.flat[0].legend(fontsize=7, loc="best")
+    fig.suptitle(f"Robot paths, map view (paper Fig. 1a) — {_title(config)}", fontsize=11)
+    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    stamp(fig, command)
+    return fig
+
+
+def error_figure(config, data, summary, command=None):
+    """Paper Fig. 1b as small multiples: one panel per family, the baseline in each."""
+    plt = _pyplot()
+    baseline = summary.get("baseline")
+    steps = np.arange(1, config.steps + 1)
+    fams = [f for f in _FAMILY_ORDER if any(family(s) == f for s in config.strategies)]
+    ncols = min(3, len(fams))
+    nrows = math.ceil(len(fams) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.6 * nrows + 0.8), sharex=True, sharey=True,
+                             squeeze=False)
+    col = colours(config.strategies)
+
+    def band(err):
+        e = np.where(np.isfinite(err), err, np.inf)
+        med = np.median(e, axis=0)
+        q1, q3 = np.percentile(e, [25, 75], axis=0)
+        return _finite_or_nan(med), _finite_or_nan(q1), _finite_or_nan(q3)
+
+    base = band(data[baseline]["error"]) if baseline in data else None
+    for ax, f in zip(axes.flat, fams):
+        if base is not None:
+            ax.fill_between(steps, base[1], base[2], color="0.6", alpha=0.25, lw=0)
+            ax.plot(steps, base[0], color="0.25", lw=1.4, label=f"{baseline} (baseline), IQR grey")
+        members = [s for s in config.strategies if family(s) == f and s != baseline]
+        last = summary["checkpoints"][-1]
+        best = min(members, key=lambda s: summary["strategies"][s]["median_error"][last] or math.inf, default=None)
+        for s in members:
+            med, q1, q3 = band(data[s]["error"])
+            c, ls = col[s]
+            if s == best:
+                ax.fill_between(steps, q1, q3, color=c, alpha=0.2, lw=0)
+            ax.plot(steps, med, color=c, ls=ls, lw=1.8, label=s + (", IQR" if s == best else ""))
+        ax.set_yscale("log")
+        ax.set_title(f"{f} family", fontsize=10)
+        ax.grid(which="both", alpha=0.3)
+        ax.legend(fontsize=7.5, loc="upper right")
+    for ax in axes.flat[len(fams):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("step k (bearings taken: k + 1)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("source error ‖x* − x̂‖, m")
+    fig.suptitle(f"Source error: median over runs (lines), inter-quartile band (paper Fig. 1b)\n{_title(config)}",
+                 fontsize=10)
+    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    stamp(fig, command)
+    return fig
+
+
+def paired_figure(config, summary, command=None):
+    """Median per-run error ratio to the baseline with its paired bootstrap 95 % CI, by checkpoint."""
+    plt = _pyplot()
+    baseline = summary.get("baseline")
+    per = summary["strategies"]
+    names = [s for s in config.strategies if per[s].get("paired")]
+    cps = summary["checkpoints"]
+    fig, ax = plt.subplots(figsize=(8.0, 0.42 * max(len(names), 1) + 1.9))
+    if not names:
+        ax.text(0.5, 0.5, f"no paired comparison (baseline {baseline} not run)", ha="center", transform=ax.transAxes)
+    markers = ("o", "s", "D")
+    offsets = np.linspace(-0.25, 0.25, len(cps))
+    for j, cp in enumerate(cps):
+        for i, s in enumerate(names):
+            p = per[s]["paired"][cp]
+            lo, hi = p["median_ratio_ci"]
+            m = p["median_ratio"]
+            if m is None or lo is None or hi is None:
+                continue
+            sig = p["verdict"] != "not significant"
+            c = f"C{j}"
+            y = i + offsets[j]
+            ax.plot([lo, hi], [y, y], color=c, lw=1.4)
+            ax.plot(m, y, marker=markers[j % 3], color=c, mfc=c if sig else "white", ms=6, ls="none",
+                    label=f"step {cp}" if i == 0 else None)
+    ax.axvline(1.0, color="black", lw=0.9)
+    ax.set_xscale("log")
+    ax.set_yticks(range(len(names)), names, fontsize=8.5)
+    ax.invert_yaxis()
+    ax.set_xlabel(f"median over runs of the error ratio  e(strategy) / e({baseline})  (1 = same error)")
+    ax.grid(axis="x", which="both", alpha=0.3)
+    ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
+    ax.set_title(f"Paired error ratio to {baseline}, 95 % paired bootstrap CI; significant = CI excludes 1 and "
+                 f"Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)}\n{_title(config)}", fontsize=9)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    stamp(fig, command)
+    return fig
+
+
+def crlb_figure(config, data, summary, command=None):
+    """The Cramér–Rao bound of the driven paths and the estimate's efficiency."""
+    plt = _pyplot()
+    steps = np.arange(1, config.steps + 1)
+    col = colours(config.strategies)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 5.4))
+    for s in config.strategies:
+        crlb = data[s]["crlb"]
+        err = data[s]["error"]
+        c, ls = col[s]
+        med = np.median(np.where(np.isfinite(crlb), crlb, np.inf), axis=0)
+        a1.plot(steps, _finite_or_nan(med), color=c, ls=ls, lw=1.6, label=s)
+        ok = np.isfinite(crlb) & np.isfinite(err)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rmse = np.sqrt(np.sum(np.where(ok, err, 0.0) ** 2, axis=0) / ok.sum(axis=0))
+            bound = np.sqrt(np.sum(np.where(ok, crlb, 0.0) ** 2, axis=0) / ok.sum(axis=0))
+            a2.plot(steps, rmse / bound, color=c, ls=ls, lw=1.6, label=s)
+    a1.set_yscale("log")
+    a1.set_xlabel("step k")
+    a1.set_ylabel("√tr(CRLB) of the driven path, m")
+    a1.set_title("Cramér–Rao bound at the true source (median over runs)", fontsize=10)
+    a2.axhline(1.0, color="black", lw=0.8)
+    a2.set_yscale("log")
+    a2.set_xlabel("step k")
+    a2.set_ylabel("RMSE / √mean tr(CRLB)  (1 = efficient), ratio")
+    a2.set_title("Efficiency of the estimate", fontsize=10)
+    for a in (a1, a2):
+        a.grid(which="both", alpha=0.3)
+    a1.legend(fontsize=7, ncol=2)
+    fig.suptitle(_title(config), fontsize=11)
+    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    stamp(fig, command)
+    return fig
+
+
+def write_figures(out: Path, config, data, summary, command: str | None = None) -> tuple[Path, ...]:
+    """Write trajectories.png, error.png, paired.png and crlb.png into ``out``; returns their paths.
+
+    ``data``: strategy -> column -> (runs, steps) array (:func:`robustloc.sim.report.arrays`)."""
+    plt = _pyplot()
+    figures = (("trajectories.png", trajectories_figure(config, data, summary, command)),
+               ("error.png", error_figure(config, data, summary, command)),
+               ("paired.png", paired_figure(config, summary, command)),
+               ("crlb.png", crlb_figure(config, data, summary, command)))
+    paths = []
+    for name, fig in figures:
+        p = Path(out) / name
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return tuple(paths)
+
+
+__all__ = ["colours", "crlb_figure", "error_figure", "map_axes", "map_limits", "map_xy", "paired_figure",
+           "stamp", "trajectories_figure", "write_figures"]

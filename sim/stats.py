@@ -1,0 +1,183 @@
+"""Statistics of the criterion comparison: bootstrap intervals and paired tests (pure numpy).
+
+Every strategy of a comparison sees the same noise draws in run i (``compare_run.run_seed``),
+so two strategies are compared *paired*, run by run:
+
+- :func:`paired_comparison`: per-run error ratio ``e_s / e_b`` and difference ``e_s - e_b``
+  against a baseline b, the median of each with a paired bootstrap 95 % CI (runs are
+  resampled as pairs), the win rate (fraction of runs where s has the smaller error, ties
+  count half) with its CI, and the two-sided Wilcoxon signed-rank p-value of the log ratios;
+- :func:`wilcoxon_signed_rank`: exact null distribution when there are no ties and at most
+  :data:`EXACT_MAX` non-zero pairs, else the normal approximation with the tie-corrected
+  variance (no continuity correction; scipy.stats.wilcoxon's defaults);
+- :func:`holm`: Holm's step-down adjustment of p-values (family-wise error control);
+- :func:`steps_to_accuracy`: per run, the first step from which the error stays at or below
+  a level to the end of the run.
+
+A run without an estimate has an infinite error: it ranks as the worst, never as missing.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: bootstrap resamples of every interval
+BOOTSTRAP = 2000
+#: largest number of non-zero pairs for which the signed-rank null is computed exactly
+EXACT_MAX = 400
+
+
+def bootstrap_ci(values, stat, rng: np.random.Generator, n: int = BOOTSTRAP) -> tuple[float, float]:
+    """Percentile bootstrap 95 % CI of ``stat(values, axis=1)`` over resampled runs.
+
+    For paired data pass the per-run paired quantity (ratio, difference, win): resampling
+    its entries resamples the pairs."""
+    x = np.asarray(values, dtype=float)
+    if x.size == 0:
+        return (math.nan, math.nan)
+    idx = rng.integers(0, x.size, size=(n, x.size))
+    s = stat(x[idx], axis=1)
+    with np.errstate(invalid="ignore"):
+        return (float(np.percentile(s, 2.5)), float(np.percentile(s, 97.5)))
+
+
+def _ranks(a: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Average ranks (1-based) of ``a`` and whether it has ties."""
+    order = np.argsort(a, kind="stable")
+    sorted_a = a[order]
+    ranks = np.empty(a.size)
+    ties = False
+    i = 0
+    while i < a.size:
+        j = i
+        while j + 1 < a.size and sorted_a[j + 1] == sorted_a[i]:
+            j += 1
+        ranks[order[i:j + 1]] = 0.5 * (i + j) + 1.0
+        ties = ties or j > i
+        i = j + 1
+    return ranks, ties
+
+
+def _signed_rank_null(n: int) -> np.ndarray:
+    """P(W+ = t), t = 0..n(n+1)/2, for n non-zero pairs under the null (ranks 1..n, fair signs)."""
+    total = n * (n + 1) // 2
+    p = np.zeros(total + 1)
+    p[0] = 1.0
+    for j in range(1, n + 1):
+        q = p.copy()
+        q[j:] += p[:total + 1 - j]
+        p = 0.5 * q
+    return p
+
+
+def wilcoxon_signed_rank(d) -> dict:
+    """Two-sided Wilcoxon signed-rank test that ``d`` is symmetric about 0.
+
+    Zeros are dropped (Wilcoxon's convention); infinities rank as the largest |d|; nan
+    is not allowed. Returns ``{"n": pairs used, "w_plus": sum of the ranks of d > 0,
+    "p": two-sided p-value, "method": "exact" | "normal"}``; p = 1 with no non-zero pair.
+    """
+    x = np.asarray(d, dtype=float).ravel()
+    if np.isnan(x).any():
+        raise ValueError("wilcoxon_signed_rank: nan in the differences")
+    x = x[x != 0.0]
+    n = int(x.size)
+    if n == 0:
+        return {"n": 0, "w_plus": 0.0, "p": 1.0, "method": "exact"}
+    ranks, ties = _ranks(np.abs(x))
+    w_plus = float(ranks[x > 0].sum())
+    if not ties and n <= EXACT_MAX:
+        null = _signed_rank_null(n)
+        cdf = np.cumsum(null)
+        w = round(w_plus)
+        lower = float(cdf[w])
+        upper = float(1.0 - cdf[w - 1]) if w > 0 else 1.0
+        return {"n": n, "w_plus": w_plus, "p": min(1.0, 2.0 * min(lower, upper)), "method": "exact"}
+    mean = n * (n + 1) / 4.0
+    _, counts = np.unique(np.abs(x), return_counts=True)
+    var = n * (n + 1) * (2 * n + 1) / 24.0 - float(np.sum(counts ** 3 - counts)) / 48.0
+    z = (w_plus - mean) / math.sqrt(var) if var > 0 else 0.0
+    return {"n": n, "w_plus": w_plus, "p": min(1.0, math.erfc(abs(z) / math.sqrt(2.0))), "method": "normal"}
+
+
+def holm(pvalues) -> list[float]:
+    """Holm-adjusted p-values, in the input order: ``p_(i) * (m - i + 1)``, made monotone."""
+    p = np.asarray(pvalues, dtype=float)
+    m = p.size
+    order = np.argsort(p, kind="stable")
+    adj = np.empty(m)
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        adj[i] = running
+    return [float(v) for v in adj]
+
+
+def paired_ratio(errors, baseline) -> np.ndarray:
+    """Per-run ``e_s / e_b``; both infinite (no estimate either way) -> 1, only e_b -> 0."""
+    e, b = np.asarray(errors, dtype=float), np.asarray(baseline, dtype=float)
+    both = np.isinf(e) & np.isinf(b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(both, 1.0, e / b)
+    return np.where(np.isnan(r) & (e == 0) & (b == 0), 1.0, r)
+
+
+def paired_comparison(errors, baseline, rng: np.random.Generator, n_boot: int = BOOTSTRAP) -> dict:
+    """Paired statistics of per-run errors (m; inf = no estimate) against the baseline's.
+
+    Keys: ``n``, ``median_ratio`` and ``median_ratio_ci`` (paired bootstrap 95 %),
+    ``median_difference`` / ``median_difference_ci`` (m), ``win_rate`` / ``win_rate_ci``,
+    ``wilcoxon_p`` (two-sided, on the log ratios) and ``wilcoxon_method``.
+    """
+    e = np.asarray(errors, dtype=float)
+    b = np.asarray(baseline, dtype=float)
+    if e.shape != b.shape or e.ndim != 1:
+        raise ValueError("paired_comparison: errors and baseline must be 1-D arrays of the same length")
+    e = np.where(np.isnan(e), np.inf, e)
+    b = np.where(np.isnan(b), np.inf, b)
+    ratio = paired_ratio(e, b)
+    both = np.isinf(e) & np.isinf(b)
+    with np.errstate(invalid="ignore"):
+        diff = np.where(both, 0.0, e - b)
+    win = np.where(e < b, 1.0, np.where(e == b, 0.5, 0.0))
+    with np.errstate(divide="ignore"):
+        log_ratio = np.log(ratio)
+    test = wilcoxon_signed_rank(log_ratio)
+    return {
+        "n": int(e.size),
+        "median_ratio": float(np.median(ratio)),
+        "median_ratio_ci": bootstrap_ci(ratio, np.median, rng, n_boot),
+        "median_difference": float(np.median(diff)),
+        "median_difference_ci": bootstrap_ci(diff, np.median, rng, n_boot),
+        "win_rate": float(np.mean(win)),
+        "win_rate_ci": bootstrap_ci(win, np.mean, rng, n_boot),
+        "wilcoxon_p": test["p"],
+        "wilcoxon_method": test["method"],
+    }
+
+
+def verdict(ratio_ci, p_adjusted: float, alpha: float) -> str:
+    """"lower" / "higher" when the CI of the median ratio excludes 1 on that side *and* the
+    (multiplicity-adjusted) p-value is below ``alpha``; else "not significant"."""
+    lo, hi = ratio_ci
+    if p_adjusted < alpha and hi < 1.0:
+        return "lower"
+    if p_adjusted < alpha and lo > 1.0:
+        return "higher"
+    return "not significant"
+
+
+def steps_to_accuracy(errors, level: float) -> np.ndarray:
+    """Per run (rows of ``errors``, (runs, steps), m), the first step (1-based) from which
+    the error stays <= ``level`` to the last step; inf when the last step is above it."""
+    e = np.asarray(errors, dtype=float)
+    above = ~(e <= level)                       # nan (no estimate) counts as above
+    steps = e.shape[1]
+    last_above = np.where(above.any(axis=1), steps - 1 - np.argmax(above[:, ::-1], axis=1), -1)
+    return np.where(last_above == steps - 1, np.inf, last_above + 2.0)
+
+
+__all__ = ["BOOTSTRAP", "EXACT_MAX", "bootstrap_ci", "holm", "paired_comparison", "paired_ratio",
+           "steps_to_accuracy", "verdict", "wilcoxon_signed_rank"]

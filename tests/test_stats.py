@@ -1,0 +1,100 @@
+"""Paired statistics of the comparison: hand-computed cases, the test's size under the null."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from robustloc.sim.stats import (
+    _signed_rank_null,
+    holm,
+    paired_comparison,
+    paired_ratio,
+    steps_to_accuracy,
+    verdict,
+    wilcoxon_signed_rank,
+)
+
+
+def test_wilcoxon_exact_hand_computed():
+    # ranks 1..5, W+ = 1 + 3 + 4 + 5 = 13; of the 32 sign patterns 3 give W+ >= 13
+    # ({}, {1}, {2} negative), so the two-sided p is 2 * 3 / 32
+    res = wilcoxon_signed_rank([1.0, -2.0, 3.0, 4.0, 5.0])
+    assert res == {"n": 5, "w_plus": 13.0, "p": pytest.approx(6 / 32, abs=1e-15), "method": "exact"}
+    # zeros are dropped; all one sign with n = 4: p = 2 / 16
+    assert wilcoxon_signed_rank([0.0, 0.1, 0.2, 0.3, 0.4])["p"] == pytest.approx(2 / 16, abs=1e-15)
+    assert wilcoxon_signed_rank([0.0, 0.0])["p"] == 1.0
+
+
+def test_wilcoxon_null_matches_enumeration():
+    n = 10
+    counts = np.zeros(n * (n + 1) // 2 + 1)
+    for signs in itertools.product((0, 1), repeat=n):
+        counts[sum(r for r, s in zip(range(1, n + 1), signs) if s)] += 1
+    assert np.allclose(_signed_rank_null(n), counts / 2**n, rtol=0, atol=1e-15)
+
+
+def test_wilcoxon_normal_with_ties_hand_computed():
+    # |d| ranks 1.5 1.5 3 5 5 5 7 8, W+ = 1.5 + 1.5 + 5 + 5 + 5 + 8 = 26, mean 18,
+    # var = 8*9*17/24 - ((2^3 - 2) + (3^3 - 3)) / 48 = 50.375
+    res = wilcoxon_signed_rank([1, 1, -2, 3, 3, 3, -4, 5])
+    assert res["method"] == "normal" and res["w_plus"] == 26.0
+    assert res["p"] == pytest.approx(math.erfc(8 / math.sqrt(50.375) / math.sqrt(2)), rel=1e-12)
+
+
+def test_wilcoxon_size_under_the_null():
+    # 600 data sets of 15 symmetric pairs: the number rejected at 5 % is Binomial(600, size)
+    # with size <= 0.05 (exact test, discrete); 30 expected, sd 5.3
+    rng = np.random.default_rng(7)
+    rejected = sum(wilcoxon_signed_rank(rng.normal(size=15))["p"] < 0.05 for _ in range(600))
+    assert 14 <= rejected <= 46
+
+
+def test_holm_hand_computed():
+    assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert holm([0.5]) == [0.5]
+
+
+def test_paired_ratio_of_missing_estimates():
+    r = paired_ratio([1.0, np.inf, np.inf, 2.0, 0.0], [2.0, 1.0, np.inf, np.inf, 0.0])
+    assert list(r) == [0.5, np.inf, 1.0, 0.0, 1.0]
+
+
+def test_paired_ci_on_a_constructed_case_with_a_known_answer():
+    rng = np.random.default_rng(0)
+    base = rng.lognormal(-4.0, 0.5, 20)
+    res = paired_comparison(0.8 * base, base, np.random.default_rng(1))
+    # every pair has ratio 0.8: the bootstrap CI of the median ratio is the point itself
+    assert res["median_ratio"] == pytest.approx(0.8)
+    assert res["median_ratio_ci"] == pytest.approx((0.8, 0.8))
+    assert res["win_rate"] == 1.0 and res["win_rate_ci"] == (1.0, 1.0)
+    # 20 tied negative log ratios: W+ = 0, var = 20*21*41/24 - (20^3 - 20)/48 = 551.25
+    assert res["wilcoxon_method"] == "normal"
+    assert res["wilcoxon_p"] == pytest.approx(math.erfc(105 / math.sqrt(551.25) / math.sqrt(2)), rel=1e-12)
+    assert res["median_difference"] == pytest.approx(np.median(-0.2 * base))
+    assert verdict(res["median_ratio_ci"], res["wilcoxon_p"], 0.05) == "lower"
+
+
+def test_paired_bootstrap_ci_covers_the_true_median_ratio():
+    # ratio = exp(N(mu, 0.3)): true median ratio exp(mu); 100 data sets of 40 pairs, the
+    # 95 % CI misses in Binomial(100, ~0.05) of them (5 expected, sd 2.2)
+    rng = np.random.default_rng(3)
+    mu = math.log(0.9)
+    misses = 0
+    for _ in range(100):
+        base = rng.lognormal(-4.0, 0.6, 40)
+        res = paired_comparison(base * np.exp(rng.normal(mu, 0.3, 40)), base, rng, n_boot=500)
+        lo, hi = res["median_ratio_ci"]
+        misses += not lo <= math.exp(mu) <= hi
+    assert misses <= 13
+
+
+def test_steps_to_accuracy():
+    e = np.array([[0.1, 0.04, 0.06, 0.01, 0.01],
+                  [0.01, 0.01, 0.01, 0.01, 0.01],
+                  [0.01, 0.01, 0.01, 0.01, 0.1],
+                  [np.nan, 0.01, 0.01, 0.01, 0.01]])
+    assert list(steps_to_accuracy(e, 0.05)) == [4.0, 1.0, np.inf, 2.0]
