@@ -200,8 +200,10 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from robustloc.sim.plots import map_axes
+
     fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
-    # world frame: x north, y east; plot east to the right, north up
+    # world frame: x north, y east; plotted as a map, east to the right, north up (sim.plots.map_axes)
     pts = [(r["x"], r["y"]) for r in result.truth if "x" in r]
     bel = [tuple(r["believed"][:2]) for r in result.truth if "believed" in r]
     if pts:
@@ -221,9 +223,8 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
             ell = (v @ (np.sqrt(np.maximum(w, 0))[:, None] * 3 * np.vstack([np.cos(t), np.sin(t)])))
             ax.plot(result.estimate[1] + ell[0], result.estimate[0] + ell[1], color="C2", lw=1,
                     label="3-sigma ellipse")
+    map_axes(ax)
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("east y [m]")
-    ax.set_ylabel("north x [m]")
     err = "-" if result.error is None else f"{result.error:.4f} m"
     ax.set_title(f"robustloc demo: {scenario.name}, {result.criterion}, {result.steps} steps, error {err}")
     ax.grid(True, alpha=0.3)

@@ -214,6 +214,10 @@ def paired_figure(config, summary, command=None):
         ax.text(0.5, 0.5, f"no paired comparison (baseline {baseline} not run)", ha="center", transform=ax.transAxes)
     markers = ("o", "s", "D")
     offsets = np.linspace(-0.25, 0.25, len(cps))
+    ends = [v for s in names for cp in cps for v in per[s]["paired"][cp]["median_ratio_ci"] if v is not None and v > 0]
+    # the axis spans the intervals, at most 0.2..3 x: a rule far off (random) is drawn at the edge
+    lo_lim = max(min(ends + [0.8]) / 1.1, 0.2)
+    hi_lim = min(max(ends + [1.25]) * 1.1, 3.0)
     for j, cp in enumerate(cps):
         for i, s in enumerate(names):
             p = per[s]["paired"][cp]
@@ -224,18 +228,24 @@ def paired_figure(config, summary, command=None):
             sig = p["verdict"] != "not significant"
             c = f"C{j}"
             y = i + offsets[j]
-            ax.plot([lo, hi], [y, y], color=c, lw=1.4)
-            ax.plot(m, y, marker=markers[j % 3], color=c, mfc=c if sig else "white", ms=6, ls="none",
-                    label=f"step {cp}" if i == 0 else None)
+            ax.plot(np.clip([lo, hi], lo_lim, hi_lim), [y, y], color=c, lw=1.4)
+            ax.plot(np.clip(m, lo_lim, hi_lim), y, marker=markers[j % 3], color=c, mfc=c if sig else "white", ms=6,
+                    ls="none", label=f"step {cp}" if i == 0 else None)
+            if not lo_lim <= m <= hi_lim:
+                ax.annotate(f"{m:.2g}", (np.clip(m, lo_lim, hi_lim), y), xytext=(-4 if m > hi_lim else 4, 0),
+                            textcoords="offset points", ha="right" if m > hi_lim else "left", va="center",
+                            fontsize=7, color=c)
     ax.axvline(1.0, color="black", lw=0.9)
     ax.set_xscale("log")
+    ax.set_xlim(lo_lim, hi_lim)
     ax.set_yticks(range(len(names)), names, fontsize=8.5)
     ax.invert_yaxis()
     ax.set_xlabel(f"median over runs of the error ratio  e(strategy) / e({baseline})  (1 = same error)")
     ax.grid(axis="x", which="both", alpha=0.3)
     ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
-    ax.set_title(f"Paired error ratio to {baseline}, 95 % paired bootstrap CI; significant = CI excludes 1 and "
-                 f"Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)}\n{_title(config)}", fontsize=9)
+    ax.set_title(f"Per-run error ratio to {baseline}: median and 95 % paired bootstrap CI\nfilled = significant "
+                 f"(CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
+                 fontsize=9)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     stamp(fig, command)
     return fig

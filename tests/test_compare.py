@@ -14,8 +14,8 @@ from robustloc.errors import ConfigError
 from robustloc.sim.compare import compare
 from robustloc.sim.compare_run import COLUMNS, RunSpec, crlb_of_path, crlb_sqrt_trace, simulate_run
 from robustloc.sim.report import checkpoints
-from robustloc.sim.stats import bootstrap_ci
 from robustloc.sim.scenarios import load_scenario
+from robustloc.sim.stats import bootstrap_ci
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
 
@@ -180,3 +180,98 @@ def test_an_estimator_exception_is_recorded_not_fatal(monkeypatch):
     assert len(res.rows) == 8                      # the run drives on blind to the end
     assert res.crash.startswith("step 3: IndexError")
     assert all(math.isnan(r[col("error")]) and r[col("mode")] == "estimator-crash" for r in res.rows[3:])
+
+
+# --- paired claims ----------------------------------------------------------------------------
+
+def _claims_on(ratio_of_run, runs=60, seed=0):
+    """The claims on synthetic errors: identification-d lognormal, uncertainty-d = that x ratio_of_run(rng, n)."""
+    from robustloc.sim.report import claims, paired_block
+
+    rng = np.random.default_rng(seed)
+    base = rng.lognormal(math.log(0.018), 0.5, (runs, 3))
+    data = {"identification-d": {"error": base}, "uncertainty-d": {"error": base * ratio_of_run(rng, (runs, 3))}}
+    block = paired_block(data, tuple(data), "identification-d", (1, 2, 3), np.random.default_rng(1))
+    per = {s: {"family": s.partition("-")[0], "final_distance_ratio": 0.9, "final_distance_ci": [0.85, 0.95],
+               "divergent_runs": 0} for s in data}
+    per["uncertainty-d"]["paired"] = block["uncertainty-d"]
+    summary = {"checkpoints": ["1", "2", "3"], "initial_range": 1.0, "baseline": "identification-d",
+               "strategies": per}
+    return claims(summary)
+
+
+def test_claim_is_not_significant_on_overlapping_paired_data():
+    # no systematic difference: each run's ratio scatters around 1 (as 0.0696 vs 0.0705 m once did)
+    c = _claims_on(lambda rng, shape: np.exp(rng.normal(0.0, 0.3, shape)))
+    x = c["uncertainty_d_beats_identification_d"]
+    assert x["result"] == "not significant" and not x["holds"]
+    assert x["median_ratio_ci"][0] < 1.0 < x["median_ratio_ci"][1]
+    assert c["best_30_percent_lower"]["result"] != "holds"
+
+
+def test_claim_holds_on_a_clear_paired_difference_and_fails_on_the_reverse():
+    c = _claims_on(lambda rng, shape: np.exp(rng.normal(math.log(0.6), 0.1, shape)))
+    x = c["uncertainty_d_beats_identification_d"]
+    assert x["result"] == "holds" and x["median_ratio_ci"][1] < 0.7 and x["win_rate"] == 1.0
+    assert c["best_30_percent_lower"]["result"] == "holds"
+    c = _claims_on(lambda rng, shape: np.exp(rng.normal(math.log(1.5), 0.1, shape)))
+    assert c["uncertainty_d_beats_identification_d"]["result"] == "does not hold"
+
+
+def test_paired_summary_and_baseline_flag(tmp_path):
+    res = compare("paper-2016", runs=3, steps=6, out=tmp_path, strategies="identification-d,uncertainty-d,straight",
+                  baseline="straight", figures=False)
+    s = res.summary
+    assert s["baseline"] == "straight" and "paired" not in s["strategies"]["straight"]
+    p = s["strategies"]["uncertainty-d"]["paired"]["6"]
+    assert p["verdict"] in ("lower", "higher", "not significant") and 0 <= p["wilcoxon_p_holm"] <= 1
+    # the paper's claims stay against identification-d
+    assert "uncertainty_d_beats_identification_d" in s["claims"]
+    with pytest.raises(ConfigError):
+        compare("paper-2016", runs=2, steps=4, out=tmp_path, baseline="nonsense", figures=False)
+
+
+# --- figures ----------------------------------------------------------------------------------
+
+def test_every_map_panel_shows_the_source_and_the_start_east_right_north_up():
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.compare import CompareConfig, run_all
+    from robustloc.sim.plots import trajectories_figure
+    from robustloc.sim.report import arrays, summarise
+
+    scn = load_scenario("paper-2016")
+    # a short run: the paths cover a few cm, the source is 1 m away
+    config = CompareConfig(scenario=scn, strategies=("identification-d", "straight"), runs=2, steps=4)
+    results = run_all(config)
+    fig = trajectories_figure(config, arrays(results, config.strategies, 2, 4), summarise(config, results, 0.0))
+    try:
+        panels = [ax for ax in fig.axes if ax.get_visible()]
+        assert len(panels) == 2
+        for ax in panels:
+            (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+            for north, east in (scn.source, scn.start):
+                assert x0 < east < x1 and y0 < north < y1
+            assert "final range / initial" in ax.get_title()      # a ratio, not metres
+        assert "east" in panels[-1].get_xlabel() and "north" in panels[0].get_ylabel()
+        star = next(ln for ln in panels[0].get_lines() if ln.get_marker() == "*")
+        assert (star.get_xdata()[0], star.get_ydata()[0]) == (scn.source[1], scn.source[0])
+    finally:
+        plt.close(fig)
+
+
+def test_map_limits_keep_the_points_outside_the_paths():
+    from robustloc.sim.plots import map_limits
+
+    east, north = np.linspace(0, 0.05, 50), np.linspace(0, 0.02, 50)
+    (x0, x1), (y0, y1) = map_limits(east, north, [(1.0, 0.0), (0.0, 0.0), (-2.0, 3.0)])
+    assert x0 < -2.0 and x1 > 1.0 and y0 < 0.0 and y1 > 3.0
+    assert x1 - x0 == pytest.approx(y1 - y0)           # equal scales
+
+
+def test_compare_help_speaks_of_the_science(capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["compare", "--help"])
+    text = capsys.readouterr().out.lower()
+    assert "paired" in text and "wilcoxon" in text and "--baseline" in text
+    assert "issue" not in text and "goal" not in text
