@@ -36,7 +36,7 @@ from tqdm import tqdm
 from robustloc.errors import ConfigError
 from robustloc.sim.compare_run import COLUMNS, RunResult, RunSpec, simulate_run
 from robustloc.sim.plots import write_figures
-from robustloc.sim.report import REFERENCE, arrays, markdown, summarise
+from robustloc.sim.report import REFERENCE, arrays, markdown, seeds_markdown, summarise
 from robustloc.sim.scenarios import PRESETS, Scenario, load_scenario
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
@@ -195,6 +195,29 @@ def compare(scenario: str | Scenario = "paper-2016", *, runs: int = 200, steps: 
     return CompareResult(out, csv_path, summary, wall, figs)
 
 
+def compare_seeds(scenario: str | Scenario = "paper-2016", *, seeds: tuple[int, ...] = (0, 1),
+                  out: str | Path = "out/compare", command: str | None = None, **kwargs) -> list[CompareResult]:
+    """:func:`compare` once per seed into ``out/seed-<n>``, then ``out/seeds.md`` and
+    ``out/seeds.json`` side by side (the within-seed CIs and the spread across seeds)."""
+    seeds = tuple(seeds)
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ConfigError(f"seeds must be distinct, got {seeds!r}")
+    out = Path(out)
+    results = [compare(scenario, seed=s, out=out / f"seed-{s}", **kwargs) for s in seeds]
+    summaries = [r.summary for r in results]
+    cmd = command or f"robustloc compare --seeds {','.join(map(str, seeds))} --out {out}"
+    (out / "seeds.md").write_text(seeds_markdown(summaries, cmd), encoding="utf-8")
+    (out / "seeds.json").write_text(json.dumps(summaries, indent=2) + "\n", encoding="utf-8")
+    return results
+
+
+def _seed_list(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise ConfigError(f"--seeds must be comma-separated integers, got {text!r}") from None
+
+
 # ----------------------------------------------------------------------------------------------
 # CLI
 # ----------------------------------------------------------------------------------------------
@@ -215,6 +238,8 @@ def register(subparsers) -> None:
     p.add_argument("--strategies", default=None, help=f"comma-separated subset of: {', '.join(STRATEGIES)}")
     p.add_argument("--estimator", default="graph", help="graph (GTSAM iSAM2, default) or implicit (pseudo-linear)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    p.add_argument("--seeds", default=None,
+                   help="comma-separated seeds: one comparison per seed in OUT/seed-N and OUT/seeds.md side by side")
     p.add_argument("--candidates", type=int, default=360, help="candidate headings per plan (default 360)")
     p.add_argument("--baseline", default=REFERENCE,
                    help=f"rule every strategy is paired against (default {REFERENCE}, the paper's classical design)")
@@ -227,11 +252,16 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     strategies = parse_strategies(args.strategies)   # unknown name -> ConfigError before any work
-    result = compare(args.scenario, runs=args.runs, steps=args.steps, strategies=strategies,
-                     estimator=args.estimator, seed=args.seed, jobs=args.jobs, out=args.out,
-                     guard=not args.no_guard, candidates=args.candidates, baseline=args.baseline,
-                     progress=not args.quiet and sys.stderr.isatty(), figures=not args.no_figures,
-                     command="robustloc compare " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["compare"] else None)
+    kwargs = {"runs": args.runs, "steps": args.steps, "strategies": strategies, "estimator": args.estimator,
+              "jobs": args.jobs, "guard": not args.no_guard, "candidates": args.candidates, "baseline": args.baseline,
+              "progress": not args.quiet and sys.stderr.isatty(), "figures": not args.no_figures,
+              "command": "robustloc compare " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["compare"] else None}
+    if args.seeds is not None:
+        results = compare_seeds(args.scenario, seeds=_seed_list(args.seeds), out=args.out, **kwargs)
+        if not args.quiet:
+            print(f"wrote {Path(args.out) / 'seeds.md'} ({len(results)} seeds)")
+        return 0
+    result = compare(args.scenario, seed=args.seed, out=args.out, **kwargs)
     if not args.quiet:
         print(f"wrote {result.csv_path.parent} in {result.wall_seconds:.1f} s")
         c = result.summary["claims"].get("best_30_percent_lower")
@@ -242,4 +272,4 @@ def run(args) -> int:
     return 0
 
 
-__all__ = ["CompareConfig", "CompareResult", "compare", "register", "run", "run_all", "csv_text"]
+__all__ = ["CompareConfig", "CompareResult", "compare", "compare_seeds", "csv_text", "register", "run", "run_all"]

@@ -39,6 +39,9 @@ ALPHA = 0.05
 ACCURACY_LEVELS = (0.05, 0.02)
 #: the uncertainty-aware families (the paper's proposal and its extensions)
 AWARE_FAMILIES = ("uncertainty", "posterior", "lookahead", "paper")
+#: rules checked for the paper's spiral (Fig. 1a) and for its error claim (Fig. 1b)
+SPIRAL_RULES = ("uncertainty-d", "posterior-d", "paper-uncertainty-d")
+ERROR_CLAIM_RULES = ("uncertainty-d", "paper-uncertainty-d")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -233,7 +236,7 @@ def claims(summary: dict) -> dict:
         r = per[REFERENCE]["final_distance_ratio"]
         ok = r is not None and 0.8 <= r <= 1.2
         out["identification_d_circles"] = {"final_distance_ratio": r, "holds": ok, "result": _result(ok, True)}
-    for name in ("uncertainty-d", "posterior-d", "paper-uncertainty-d"):
+    for name in SPIRAL_RULES:
         if name in per:
             e = per[name]
             hi = e["final_distance_ci"][1]
@@ -243,7 +246,7 @@ def claims(summary: dict) -> dict:
             out[f"{name.replace('-', '_')}_spirals_in"] = {
                 "final_distance_ratio": e["final_distance_ratio"], "ci_high": _num(hi) if hi is not None else None,
                 "holds": ok, "result": _result(ok, lo is not None and lo / initial >= 0.8)}
-    for name in ("uncertainty-d", "paper-uncertainty-d"):
+    for name in ERROR_CLAIM_RULES:
         p = _versus_reference(summary, name)
         if p is not None:
             ok = p["verdict"] == "lower"
@@ -361,14 +364,14 @@ def markdown(summary: dict, command: str) -> str:
         x = c["identification_d_circles"]
         lines.append(f"- identification-d circles the source (final distance {_f(x['final_distance_ratio'], 2)} x the "
                      f"initial range; circle = within 0.8–1.2): {word(x)}.")
-    for name in ("uncertainty-d", "posterior-d", "paper-uncertainty-d"):
+    for name in SPIRAL_RULES:
         key = f"{name.replace('-', '_')}_spirals_in"
         if key in c:
             x = c[key]
             lines.append(f"- {name} closes in / spirals toward the source (final distance "
                          f"{_f(x['final_distance_ratio'], 2)} x initial, CI upper end {_f(x['ci_high'], 2)}; "
                          f"spiral = upper end below 0.8): {word(x)}.")
-    for name in ("uncertainty-d", "paper-uncertainty-d"):
+    for name in ERROR_CLAIM_RULES:
         key = f"{name.replace('-', '_')}_beats_identification_d"
         if key in c:
             x = c[key]
@@ -389,4 +392,34 @@ def markdown(summary: dict, command: str) -> str:
                "The CRLB is the Gaussian-equivalent bound J = Σ g gᵀ/σ_m² at the true source over the true "
                "positions (σ_m = bound/√3); the bearing noise is bounded-uniform, so ratios near or below 1 are "
                "possible."), ""]
+    return "\n".join(lines)
+
+
+def seeds_markdown(summaries: list[dict], command: str) -> str:
+    """seeds.md: the same comparison on several seeds, side by side: each strategy's median
+    error and paired ratio (with their within-seed CIs) per seed, and the spread across seeds."""
+    first = summaries[0]
+    last = first["checkpoints"][-1]
+    seeds = [s["seed"] for s in summaries]
+    baseline = first.get("baseline", REFERENCE)
+    lines = [f"# Criterion comparison on {len(seeds)} seeds — {first['scenario']}, {first['estimator']} estimator", "",
+             f"Command: `{command}`", "",
+             (f"{first['runs']} runs x {first['steps']} steps per strategy and seed; seeds {', '.join(map(str, seeds))} "
+              f"(one directory each, with its own summary.md). Step {last}. Brackets: the within-seed bootstrap "
+              f"95 % CI; 'spread' = the largest over the smallest median across seeds. Ratio: the paired median "
+              f"per-run error ratio to {baseline}; verdicts as in each summary.md (CI excludes 1 and "
+              f"Holm-adjusted Wilcoxon p < {first['alpha']})."), "",
+             "| strategy | " + " | ".join(f"median err, seed {s}" for s in seeds) + " | spread | "
+             + " | ".join(f"ratio, seed {s}" for s in seeds) + " |",
+             "|---|" + "---|" * (2 * len(seeds) + 1)]
+    for name in first["strategies"]:
+        med = [x["strategies"][name]["median_error"][last] for x in summaries]
+        cells = [_ci(m, x["strategies"][name]["median_error_ci"][last]) for m, x in zip(med, summaries)]
+        ok = [m for m in med if m]
+        cells.append(_f(max(ok) / min(ok), 2) if len(ok) == len(med) else "–")
+        for x in summaries:
+            p = x["strategies"][name].get("paired", {}).get(last)
+            cells.append("baseline" if p is None else f"{_ci(p['median_ratio'], p['median_ratio_ci'], 3)} {p['verdict']}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines.append("")
     return "\n".join(lines)

@@ -275,3 +275,15 @@ def test_compare_help_speaks_of_the_science(capsys):
     text = capsys.readouterr().out.lower()
     assert "paired" in text and "wilcoxon" in text and "--baseline" in text
     assert "issue" not in text and "goal" not in text
+
+
+def test_seeds_side_by_side(tmp_path, capsys):
+    assert cli_main(["compare", "--runs", "2", "--steps", "5", "--seeds", "0,1", "--no-figures",
+                     "--strategies", "identification-d,uncertainty-d", "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "seeds.md").read_text()
+    assert "seed 0" in md and "seed 1" in md and "| uncertainty-d |" in md
+    assert (tmp_path / "seed-0" / "summary.md").exists() and (tmp_path / "seed-1" / "runs.csv").exists()
+    a = json.loads((tmp_path / "seeds.json").read_text())
+    assert [s["seed"] for s in a] == [0, 1]
+    assert cli_main(["compare", "--seeds", "0,x", "--out", str(tmp_path)]) == 1
+    assert "--seeds" in capsys.readouterr().err
