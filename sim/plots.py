@@ -148,7 +148,7 @@ def trajectories_figure(config, data, summary, command=None):
         map_axes(ax, xlabel=False)
     axes.flat[0].legend(fontsize=7, loc="best")
     fig.suptitle(f"Robot paths, map view (paper Fig. 1a) — {_title(config)}", fontsize=11)
-    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    fig.tight_layout(rect=(0, 0.02, 1, 0.975))
     stamp(fig, command)
     return fig
 
@@ -232,12 +232,16 @@ def paired_figure(config, summary, command=None):
             ax.plot(np.clip(m, lo_lim, hi_lim), y, marker=markers[j % 3], color=c, mfc=c if sig else "white", ms=6,
                     ls="none", label=f"step {cp}" if i == 0 else None)
             if not lo_lim <= m <= hi_lim:
-                ax.annotate(f"{m:.2g}", (np.clip(m, lo_lim, hi_lim), y), xytext=(-4 if m > hi_lim else 4, 0),
-                            textcoords="offset points", ha="right" if m > hi_lim else "left", va="center",
-                            fontsize=7, color=c)
+                right = m > hi_lim
+                ax.annotate(f"{m:.3g} →" if right else f"← {m:.3g}", (np.clip(m, lo_lim, hi_lim), y),
+                            xytext=(-9 if right else 9, 0), textcoords="offset points", ha="right" if right else "left",
+                            va="center", fontsize=7, color=c)
     ax.axvline(1.0, color="black", lw=0.9)
     ax.set_xscale("log")
     ax.set_xlim(lo_lim, hi_lim)
+    ticks = [t for t in (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.25, 1.5, 2.0, 3.0) if lo_lim <= t <= hi_lim]
+    ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+    ax.xaxis.set_minor_locator(plt.NullLocator())
     ax.set_yticks(range(len(names)), names, fontsize=8.5)
     ax.invert_yaxis()
     ax.set_xlabel(f"median over runs of the error ratio  e(strategy) / e({baseline})  (1 = same error)")
