@@ -71,6 +71,20 @@ def map_limits(east, north, keep, margin: float = 0.06) -> tuple[tuple[float, fl
     return (cx - half, cx + half), (cy - half, cy + half)
 
 
+def _bottom_of_columns(axes, n: int) -> list:
+    """The lowest of the first ``n`` panels in each column of an axes grid (the others are hidden);
+    its x tick labels are turned on (``sharex`` hides them above the bottom row)."""
+    nrows, ncols = axes.shape
+    out = []
+    for c in range(ncols):
+        rows = [r for r in range(nrows) if r * ncols + c < n]
+        if rows:
+            ax = axes[rows[-1], c]
+            ax.xaxis.set_tick_params(labelbottom=True)
+            out.append(ax)
+    return out
+
+
 def stamp(fig, command: str | None) -> None:
     """The command that produced the figure and today's date, bottom left."""
     text = f"{command or 'robustloc compare'}  ·  {datetime.date.today().isoformat()}"
@@ -142,7 +156,7 @@ def trajectories_figure(config, data, summary, command=None):
         ax.grid(alpha=0.3)
     for ax in axes.flat[n:]:
         ax.set_visible(False)
-    for ax in axes[-1]:
+    for ax in _bottom_of_columns(axes, n):
         map_axes(ax, ylabel=False)
     for ax in axes[:, 0]:
         map_axes(ax, xlabel=False)
@@ -191,7 +205,7 @@ def error_figure(config, data, summary, command=None):
         ax.legend(fontsize=7.5, loc="upper right")
     for ax in axes.flat[len(fams):]:
         ax.set_visible(False)
-    for ax in axes[-1]:
+    for ax in _bottom_of_columns(axes, len(fams)):
         ax.set_xlabel("step k (bearings taken: k + 1)")
     for ax in axes[:, 0]:
         ax.set_ylabel("source error ‖x* − x̂‖, m")
