@@ -412,7 +412,7 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
              "| strategy | " + " | ".join(f"median err, seed {s}" for s in seeds) + " | spread | "
              + " | ".join(f"ratio, seed {s}" for s in seeds) + " |",
              "|---|" + "---|" * (2 * len(seeds) + 1)]
-    for name in first["strategies"]:
+    for name in [n for n in first["strategies"] if all(n in x["strategies"] for x in summaries)]:
         med = [x["strategies"][name]["median_error"][last] for x in summaries]
         cells = [_ci(m, x["strategies"][name]["median_error_ci"][last]) for m, x in zip(med, summaries)]
         ok = [m for m in med if m]
