@@ -10,7 +10,7 @@ first bearing were exact).
 from __future__ import annotations
 
 from robustloc.errors import ConfigError, InputError
-from robustloc.graphs.policy import BASELINES, RULES, canonical_rule_name
+from robustloc.graphs.policy import RULES, canonical_rule_name, parse_rule
 
 #: Every strategy of the default comparison, in the order tables and figures list them.
 STRATEGIES: tuple[str, ...] = RULES
@@ -34,5 +34,5 @@ def parse_strategies(text: str | None) -> tuple[str, ...]:
 
 
 def family(name: str) -> str:
-    """"identification" / "uncertainty" / "posterior" / "lookahead" / "baseline"."""
-    return "baseline" if name in BASELINES else name.partition("-")[0]
+    """"identification" / "uncertainty" / "posterior" / "lookahead" / "paper" / "baseline"."""
+    return parse_rule(name).family
