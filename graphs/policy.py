@@ -32,8 +32,8 @@ The rule, in order (:func:`next_heading`):
 4. otherwise plan (:func:`robustloc.graphs.planner.plan_heading`) on the estimate, with the
    other vehicles' pending moves taken as already measured there. The trap guard
    (:class:`~robustloc.graphs.guard.TrapGuard`) applies to the uncertainty, posterior and
-   lookahead families when the rule has it on; the identification family is the paper's
-   baseline as published and is never guarded. A posterior/lookahead rule without a joint
+   lookahead families when the rule has it on; the identification family (the paper's
+   baseline) and paper-uncertainty-d (its proposal) are run as published, never guarded. A posterior/lookahead rule without a joint
    covariance yet (the source is not in the graph) plans with identification-d, unguarded.
 """
 
