@@ -335,6 +335,76 @@ def lookahead_scores(state: PlannerState, headings, horizon: int, names=NAMES) -
     return covariance_criteria_2x2(iyy / det, -ixy / det, ixx / det, names)
 
 
+#: Julier's kappa = 3 - n for the n = 2 relative position: sigma points d_hat and
+#: d_hat +- sqrt(n + kappa) L e_i (L L^T = E), weights kappa / (n + kappa) and 1 / (2 (n + kappa))
+SIGMA_KAPPA = 1.0
+
+
+def relative_sigma_points(mean, cov) -> tuple[np.ndarray, np.ndarray]:
+    """Unscented sigma points (5, 2) and weights (5,) of a 2-D Gaussian (mean (2,), cov 2x2).
+
+    ``L`` is the lower Cholesky factor of ``cov`` in closed form (a negative pivot, from a
+    covariance that is PSD only to rounding, counts as 0); weights sum to 1.
+    """
+    m = np.asarray(mean, dtype=float)
+    c = np.asarray(cov, dtype=float)
+    l11 = math.sqrt(max(float(c[0, 0]), 0.0))
+    l21 = float(c[1, 0]) / l11 if l11 > 0 else 0.0
+    l22 = math.sqrt(max(float(c[1, 1]) - l21 * l21, 0.0))
+    scale = math.sqrt(2.0 + SIGMA_KAPPA)
+    cols = scale * np.array([[l11, l21], [0.0, l22]])         # rows: the columns L e_1, L e_2
+    points = np.vstack([m, m + cols[0], m - cols[0], m + cols[1], m - cols[1]])
+    outer = 1.0 / (2.0 * (2.0 + SIGMA_KAPPA))
+    return points, np.array([SIGMA_KAPPA / (2.0 + SIGMA_KAPPA), outer, outer, outer, outer])
+
+
+def expected_scores(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
+    """Posterior criteria after ``horizon`` bearings along a straight leg, *expected* over the
+    relative position d = s - u_K (fast path of the expected family).
+
+    For candidate alpha and each sigma point d_j of d ~ N(s_hat - u_K, E)
+    (:func:`relative_sigma_points`; E = P_uu - P_us - P_su + P_ss of the joint), the (u, s)
+    covariance P (4x4, joint_cov) is carried along the leg by an extended Kalman
+    prediction, k = 1..H: ``P += blkdiag(Q(alpha), 0)`` (the odometry noise of the step),
+    then the bearing from ``u_K + k r e_alpha`` with ``h = [-g, g]``,
+    ``g = azimuth_gradient`` at the hypothesised relative position ``d_j - k r e_alpha``:
+    ``S = h P h^T + sigma_m^2``, ``P -= (P h^T)(P h^T)^T / S`` (the robot-source correlation
+    is carried in P). The score of a candidate is ``sum_j w_j crit(P_ss^(j))``.
+
+    So a path is worth what it is worth on average over where the source may be: a leg
+    that is informative only if s_hat is exact (closing in on it, passing it closely)
+    scores what it scores on the hypotheses beside it. All candidates x 5 sigma points in
+    one vectorised expression per step; O(H) per candidate.
+    """
+    names = check_criterion_names(names)
+    if state.joint_cov is None:
+        raise InputError("the expected family needs PlannerState.joint_cov (4x4 of u_K, s)")
+    a = np.asarray(headings, dtype=float).reshape(-1)
+    points, weights = relative_sigma_points(state.source - state.current, _joint(state)["e"])
+    cos_a, sin_a = np.cos(a)[:, None], np.sin(a)[:, None]
+    q11, q12, q22 = state.motion.step_covariance_terms(cos_a, sin_a, state.step)    # (n, 1)
+    # P entry-major, (4, 4, n, J): every entry one contiguous array over candidates x points
+    p = np.array(np.broadcast_to(state.joint_cov[:, :, None, None], (4, 4, a.size, points.shape[0])))
+    var_m = state.bearing_std ** 2
+    floor = 1e-24 * max(float(np.sum((state.source - state.current) ** 2)), state.step ** 2)
+    px, py = points[None, :, 0], points[None, :, 1]
+    for k in range(1, horizon + 1):
+        p[0, 0] += q11
+        p[0, 1] += q12
+        p[1, 0] += q12
+        p[1, 1] += q22
+        dx = px - (k * state.step) * cos_a                                  # d_j - k r e_alpha (n, J)
+        dy = py - (k * state.step) * sin_a
+        inv_rho2 = 1.0 / np.maximum(dx * dx + dy * dy, floor)
+        gx, gy = -dy * inv_rho2, dx * inv_rho2
+        dd = p[:, 2:] - p[:, :2]                                            # P h^T = (P_.s - P_.u) g
+        ph = dd[:, 0] * gx + dd[:, 1] * gy                                  # (4, n, J)
+        ph /= np.sqrt((ph[2] - ph[0]) * gx + (ph[3] - ph[1]) * gy + var_m)  # / sqrt(S)
+        p -= ph[:, None] * ph[None, :]
+    crit = covariance_criteria_2x2(p[2, 2], p[2, 3], p[3, 3], names)
+    return {name: crit[name] @ weights for name in names}
+
+
 def scorer_for(base, horizon: int, lookahead):
     """The scorer for a plan: the one-step ``base`` or, for the posterior family with
     horizon > 1, the look-ahead one."""
@@ -350,16 +420,19 @@ def scorer_for(base, horizon: int, lookahead):
 
 
 def plan_heading(state: PlannerState, criterion="uncertainty-d", candidates: int = 360, refine: bool = True,
-                 guard: TrapGuard | None = None, horizon: int = 1) -> PlanResult:
+                 guard: TrapGuard | None = None, horizon: int = 1, expectation: bool = False) -> PlanResult:
     """Choose the next heading alpha_{K+1} (rad, world) by the predicted criterion (fast path).
 
     ``criterion``: a Criterion or key like "uncertainty-d"; ``candidates``: grid size over
     (-pi, pi]; ``refine``: finer grids around the best candidate (never worse than the grid
     best); ``guard``: TrapGuard (default TrapGuard(); TrapGuard.off() for the plain greedy rule);
     ``horizon``: for the posterior family, score the source covariance after that many
-    steps along each candidate heading (:func:`lookahead_scores`); 1 = greedy one step.
+    steps along each candidate heading (:func:`lookahead_scores`); 1 = greedy one step;
+    ``expectation``: with horizon > 1, score that leg by :func:`expected_scores` instead
+    (odometry noise, robot-source correlation, expectation over the relative position).
     """
-    return plan_with_scorer(state, criterion, candidates, refine, guard, scorer_for(candidate_scores, horizon, lookahead_scores),
+    ahead = expected_scores if expectation else lookahead_scores
+    return plan_with_scorer(state, criterion, candidates, refine, guard, scorer_for(candidate_scores, horizon, ahead),
                  horizon)
 
 

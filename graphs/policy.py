@@ -12,8 +12,11 @@ Rule names (:func:`parse_rule`), accepted alike by ``compare --strategies``,
 - ``<family>-<name>`` with family ``identification`` (criteria of J_x, eq. 14, maximised),
   ``uncertainty`` (criteria of the paper's U, eq. 15), ``posterior`` (criteria of the factor
   graph's source marginal, predicted one step) or ``lookahead`` (posterior criteria after
-  :data:`LOOKAHEAD_HORIZON` bearings along a straight leg), and name ``d``, ``cond``,
-  ``e`` or ``a`` (graphs.criteria). A rule name fixes the horizon.
+  :data:`LOOKAHEAD_HORIZON` bearings along a straight leg) or ``expected`` (the same leg
+  with its odometry noise and the robot-source correlation carried, the criterion expected
+  over sigma points of the robot-source relative position; never guarded:
+  graphs.planner.expected_scores), and name ``d``, ``cond``, ``e`` or ``a``
+  (graphs.criteria). A rule name fixes the horizon.
 - baselines ``random`` (uniform heading each step, from the caller's generator),
   ``straight`` (perpendicular to the vehicle's first bearing, clockwise) and ``circle``
   (constant turn rate ``r / rho`` from that heading; rho = ``Knowledge.reference_range``,
@@ -30,8 +33,9 @@ The rule, in order (:func:`next_heading`):
    other vehicles' pending moves taken as already measured there. The trap guard
    (:class:`~robustloc.graphs.guard.TrapGuard`) applies to the uncertainty, posterior and
    lookahead families when the rule has it on; the identification family is the paper's
-   baseline as published and is never guarded. A posterior/lookahead rule without a joint
-   covariance yet (the source is not in the graph) plans with identification-d, unguarded.
+   baseline as published and the expected family needs none, so neither is ever guarded.
+   A posterior/lookahead/expected rule without a joint covariance yet (the source is not in
+   the graph) plans with identification-d, unguarded.
 """
 
 from __future__ import annotations
@@ -47,9 +51,14 @@ from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, wrap_angle
 from robustloc.graphs.planner import PlannerState, plan_heading
 
-#: bearings scored ahead by the lookahead family (graphs.planner.lookahead_scores)
+#: bearings scored ahead by the lookahead and expected families (graphs.planner.lookahead_scores,
+#: expected_scores)
 LOOKAHEAD_HORIZON = 20
-FAMILIES = ("identification", "uncertainty", "posterior", "lookahead")
+FAMILIES = ("identification", "uncertainty", "posterior", "lookahead", "expected")
+#: families that score a leg of LOOKAHEAD_HORIZON bearings with posterior criteria
+AHEAD_FAMILIES = ("lookahead", "expected")
+#: families the trap guard never binds
+UNGUARDED_FAMILIES = ("identification", "expected")
 BASELINES = ("random", "straight", "circle")
 #: every rule of the default comparison, in the order tables and figures list them
 RULES: tuple[str, ...] = (
@@ -57,6 +66,7 @@ RULES: tuple[str, ...] = (
     "uncertainty-d", "uncertainty-e", "uncertainty-cond",
     "posterior-d", "posterior-a", "posterior-e",
     "lookahead-d", "lookahead-a", "lookahead-e",
+    "expected-d", "expected-a",
     "random", "straight", "circle",
 )
 FALLBACK = "identification-d"
@@ -66,7 +76,8 @@ FALLBACK = "identification-d"
 class Rule:
     """A decision rule: its ``name`` (module docstring) and how it plans.
 
-    ``guard``: the trap guard on the uncertainty/posterior/lookahead families;
+    ``guard``: the trap guard on the uncertainty/posterior/lookahead families (the
+    identification and expected families ignore it);
     ``candidates``: headings of the planner's grid over (-pi, pi]; ``refine``: local
     refinement around the grid's best. Build with :func:`parse_rule`.
     """
@@ -86,13 +97,13 @@ class Rule:
 
     @property
     def family(self) -> str:
-        """"identification" / "uncertainty" / "posterior" / "lookahead" / "baseline"."""
+        """"identification" / "uncertainty" / "posterior" / "lookahead" / "expected" / "baseline"."""
         return "baseline" if self.name in BASELINES else self.name.partition("-")[0]
 
     @property
     def horizon(self) -> int:
-        """Bearings scored ahead: LOOKAHEAD_HORIZON for the lookahead family, else 1."""
-        return LOOKAHEAD_HORIZON if self.family == "lookahead" else 1
+        """Bearings scored ahead: LOOKAHEAD_HORIZON for the lookahead and expected families, else 1."""
+        return LOOKAHEAD_HORIZON if self.family in AHEAD_FAMILIES else 1
 
     @property
     def criterion(self):
@@ -100,12 +111,12 @@ class Rule:
         if self.family == "baseline":
             return None
         fam, _, crit = self.name.partition("-")
-        return parse_criterion(("posterior" if fam == "lookahead" else fam) + "-" + crit)
+        return parse_criterion(("posterior" if fam in AHEAD_FAMILIES else fam) + "-" + crit)
 
     @property
     def needs_joint(self) -> bool:
-        """True when the rule reads the (u_K, s) joint covariance (posterior, lookahead)."""
-        return self.family in ("posterior", "lookahead")
+        """True when the rule reads the (u_K, s) joint covariance (posterior, lookahead, expected)."""
+        return self.family in ("posterior",) + AHEAD_FAMILIES
 
 
 def canonical_rule_name(name) -> str:
@@ -118,7 +129,7 @@ def canonical_rule_name(name) -> str:
         return text
     fam, sep, crit = text.partition("-")
     if sep and fam in FAMILIES:
-        base = "posterior" if fam == "lookahead" else fam
+        base = "posterior" if fam in AHEAD_FAMILIES else fam
         try:
             c = parse_criterion(f"{base}-{crit}")
         except InputError:
@@ -236,7 +247,7 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     if not usable_estimate(know):
         return Decision(wrap_angle(know.own_azimuth - math.pi / 2), math.nan, FALLBACK, "fallback-perpendicular")
     crit, mode = rule.criterion, "plan"
-    guarded = rule.guard and rule.family != "identification"
+    guarded = rule.guard and rule.family not in UNGUARDED_FAMILIES
     joint = know.joint_cov if rule.needs_joint else None
     horizon = rule.horizon
     if rule.needs_joint and joint is None:
@@ -253,7 +264,8 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     state = PlannerState(positions, azimuths, source, know.current, know.step, know.motion, know.bearing_std,
                          know.model_sigma, joint)
     res = plan_heading(state, crit, candidates=rule.candidates, refine=rule.refine,
-                       guard=TrapGuard() if guarded else TrapGuard.off(), horizon=horizon)
+                       guard=TrapGuard() if guarded else TrapGuard.off(), horizon=horizon,
+                       expectation=rule.family == "expected")
     if mode == "plan" and res.criterion.key != crit.key:
         mode = "warmup"
     return Decision(float(res.heading), float(res.score), res.criterion.key, mode)

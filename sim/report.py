@@ -165,7 +165,7 @@ def claims(summary: dict) -> dict:
     - circle: identification-d's final distance within 0.8..1.2 x the initial range;
     - spiral: uncertainty-d / posterior-d end below 0.8 x the initial range;
     - paper error claim: uncertainty-d's final median error below identification-d's;
-    - goal: the best uncertainty-aware strategy (uncertainty-*, posterior-*, lookahead-*) by final median
+    - goal: the best uncertainty-aware strategy (uncertainty-*, posterior-*, lookahead-*, expected-*) by final median
       error is >= 30 % below identification-d with zero divergent runs.
     """
     per = summary["strategies"]
@@ -187,7 +187,7 @@ def claims(summary: dict) -> dict:
         u = per["uncertainty-d"]["median_error"][last]
         out["uncertainty_d_beats_identification_d"] = {"median_error": u, "identification_d": ref,
                                                        "holds": u is not None and u < ref}
-    aware = [s for s in per if per[s]["family"] in ("uncertainty", "posterior", "lookahead")
+    aware = [s for s in per if per[s]["family"] in ("uncertainty", "posterior", "lookahead", "expected")
              and per[s]["median_error"][last] is not None]
     if ref is not None and aware:
         best = min(aware, key=lambda s: (per[s]["divergent_runs"], per[s]["median_error"][last]))
@@ -281,7 +281,7 @@ def markdown(summary: dict, command: str) -> str:
 # the Agg backend is chosen before pyplot is first imported.
 
 _FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens",
-                   "lookahead": "Purples", "baseline": "Greys"}
+                   "lookahead": "Purples", "expected": "Reds", "baseline": "Greys"}
 _STYLES = ("-", "--", ":")
 #: strategies whose inter-quartile band is drawn when many are plotted (the paper's pair + ours)
 _BANDED = ("identification-d", "uncertainty-d", "posterior-d", "lookahead-d")

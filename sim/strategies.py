@@ -34,5 +34,5 @@ def parse_strategies(text: str | None) -> tuple[str, ...]:
 
 
 def family(name: str) -> str:
-    """"identification" / "uncertainty" / "posterior" / "lookahead" / "baseline"."""
+    """"identification" / "uncertainty" / "posterior" / "lookahead" / "expected" / "baseline"."""
     return "baseline" if name in BASELINES else name.partition("-")[0]

@@ -20,7 +20,7 @@ from robustloc.graphs.criteria import (
 )
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import azimuth, azimuth_gradient, identification_row
-from robustloc.graphs.planner import PlannerState, PlanResult, plan_with_scorer, scorer_for
+from robustloc.graphs.planner import SIGMA_KAPPA, PlannerState, PlanResult, plan_with_scorer, scorer_for
 
 
 def reference_scores(state: PlannerState, family: str, headings, names=NAMES) -> dict[str, np.ndarray]:
@@ -72,8 +72,54 @@ def lookahead_scores_reference(state: PlannerState, headings, horizon: int, name
     return {n: np.array(out[n]) for n in names}
 
 
+def expected_scores_reference(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
+    """:func:`expected_scores` rebuilt per candidate and sigma point in batch form: sigma
+    points from ``np.linalg.cholesky`` of the relative covariance, then the information
+    matrix of (u_K, s, u_{K+1}, ..., u_{K+H}) -- the prior inv(joint_cov), H odometry
+    factors ``u_{K+k} - u_{K+k-1} ~ N(r e_alpha, Q(alpha))`` and H bearing factors
+    linearised at the hypothesised relative positions -- inverted whole (tests). Needs an
+    invertible joint_cov and motion noise with both bounds > 0."""
+    p = state.joint_cov
+    rel = p[:2, :2] - p[:2, 2:] - p[2:, :2] + p[2:, 2:]
+    chol = np.linalg.cholesky(rel)
+    d0 = state.source - state.current
+    c = math.sqrt(2.0 + SIGMA_KAPPA)
+    points = [d0, d0 + c * chol[:, 0], d0 - c * chol[:, 0], d0 + c * chol[:, 1], d0 - c * chol[:, 1]]
+    weights = [SIGMA_KAPPA / (2.0 + SIGMA_KAPPA)] + [1.0 / (2.0 * (2.0 + SIGMA_KAPPA))] * 4
+    n = 4 + 2 * horizon
+
+    def pose(k):                      # columns of u_{K+k} in the batch state
+        return slice(0, 2) if k == 0 else slice(4 + 2 * (k - 1), 4 + 2 * k)
+
+    out: dict[str, list] = {name: [] for name in ("d", "cond", "e", "a")}
+    for alpha in np.asarray(headings, dtype=float):
+        e_a = np.array([math.cos(alpha), math.sin(alpha)])
+        q_inv = np.linalg.inv(state.motion.step_covariance(alpha, state.step))
+        total = {name: 0.0 for name in out}
+        for d_j, w_j in zip(points, weights):
+            info = np.zeros((n, n))
+            info[:4, :4] = np.linalg.inv(p)
+            for k in range(1, horizon + 1):
+                a = np.zeros((2, n))
+                a[:, pose(k - 1)] = -np.eye(2)
+                a[:, pose(k)] = np.eye(2)
+                info += a.T @ q_inv @ a
+                g = azimuth_gradient(d_j - k * state.step * e_a, np.zeros(2))
+                h = np.zeros(n)
+                h[pose(k)] = -g
+                h[2:4] = g
+                info += np.outer(h, h) / state.bearing_std**2
+            for name, v in covariance_criteria(np.linalg.inv(info)[2:4, 2:4]).items():
+                total[name] += w_j * float(v)
+        for name in out:
+            out[name].append(total[name])
+    return {name: np.array(out[name]) for name in names}
+
+
 def plan_heading_reference(state: PlannerState, criterion="uncertainty-d", candidates: int = 360,
-                           refine: bool = False, guard: TrapGuard | None = None, horizon: int = 1) -> PlanResult:
+                           refine: bool = False, guard: TrapGuard | None = None, horizon: int = 1,
+                           expectation: bool = False) -> PlanResult:
     """Same as :func:`plan_heading` but scored by :func:`reference_scores` (slow, for tests)."""
+    ahead = expected_scores_reference if expectation else lookahead_scores_reference
     return plan_with_scorer(state, criterion, candidates, refine, guard,
-                 scorer_for(reference_scores, horizon, lookahead_scores_reference), horizon)
+                 scorer_for(reference_scores, horizon, ahead), horizon)

@@ -15,9 +15,16 @@ from robustloc.graphs.planner import (
     PlannerState,
     candidate_headings,
     candidate_scores,
+    expected_scores,
     plan_heading,
+    relative_sigma_points,
 )
-from planner_reference import lookahead_scores_reference, plan_heading_reference, reference_scores
+from planner_reference import (
+    expected_scores_reference,
+    lookahead_scores_reference,
+    plan_heading_reference,
+    reference_scores,
+)
 from robustloc.sim.scenarios import load_scenario
 
 PAPER = load_scenario("paper-2016")
@@ -299,3 +306,84 @@ def test_lookahead_choice_is_best_of_the_horizon_objective_and_bad_horizon_refus
     assert lookahead_scores_reference(state, [one.heading], 40)["d"][0] >= ref[-1]
     with pytest.raises(InputError):
         plan_heading(state, "posterior-d", horizon=0)
+
+
+# --------------------------------------------------------------------------------------
+# expected family: the leg's criterion expected over the relative position, odometry carried
+# --------------------------------------------------------------------------------------
+
+def _expected_state(rng: np.random.Generator) -> PlannerState:
+    """Random geometry with an invertible joint and both motion-noise bounds > 0 (the batch
+    reference inverts them)."""
+    k = int(rng.integers(2, 60))
+    src = rng.uniform(-2, 2, 2)
+    t = rng.uniform(-np.pi, np.pi, k)
+    pos = src + rng.uniform(0.3, 3.0) * np.stack([np.cos(t), np.sin(t)], 1)
+    az = np.arctan2(src[1] - pos[:, 1], src[0] - pos[:, 0]) + rng.uniform(-0.1, 0.1, k)
+    a = rng.normal(size=(4, 4))
+    joint = a @ a.T * 10 ** rng.uniform(-4, -1) + np.eye(4) * 1e-4
+    motion = MotionNoise(float(rng.uniform(0.01, 0.1)), float(rng.uniform(0.01, 0.1)))
+    return PlannerState(pos, az, src + rng.normal(0, 0.05, 2), pos[-1], float(rng.uniform(0.01, 0.1)), motion,
+                        float(rng.uniform(0.02, 0.3)), 0.0, joint)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_expected_fast_matches_batch_reference(seed):
+    """Sequential Kalman prediction over candidates x sigma points (fast) == the batch
+    information matrix of the leg inverted whole per candidate and point (reference)."""
+    rng = np.random.default_rng(2000 + seed)
+    state = _expected_state(rng)
+    h = np.linspace(-np.pi, np.pi, 25)
+    horizon = int(rng.integers(1, 25))
+    fast, ref = expected_scores(state, h, horizon), expected_scores_reference(state, h, horizon)
+    for name in NAMES:
+        np.testing.assert_allclose(fast[name], ref[name], rtol=1e-7, atol=0, err_msg=name)
+    for crit in ("posterior-d", "posterior-a"):
+        p1 = plan_heading(state, crit, candidates=48, refine=False, guard=TrapGuard.off(), horizon=horizon,
+                          expectation=True)
+        p2 = plan_heading_reference(state, crit, candidates=48, refine=False, guard=TrapGuard.off(),
+                                    horizon=horizon, expectation=True)
+        if p1.heading != p2.heading:          # only for a tie within the reference's rounding
+            i, j = (int(np.flatnonzero(p1.headings == x)[0]) for x in (p1.heading, p2.heading))
+            assert abs(p2.scores[i] - p2.scores[j]) <= 1e-7 * abs(p2.scores[j])
+
+
+def test_expected_sigma_points_and_the_one_step_posterior():
+    """The sigma points have the relative position's mean and covariance; with no relative
+    uncertainty (s and u_K perfectly correlated) and one step, the expected family is the
+    greedy posterior family's one-step score (the same Kalman update)."""
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(2, 2))
+    cov = a @ a.T
+    pts, w = relative_sigma_points([0.3, -0.2], cov)
+    assert w.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(w @ pts, [0.3, -0.2], atol=1e-15)
+    dev = pts - w @ pts
+    np.testing.assert_allclose((w[:, None] * dev).T @ dev, cov, rtol=1e-12)
+    for _ in range(10):
+        state = _expected_state(rng)
+        b = rng.normal(size=(2, 2))
+        c = b @ b.T * 1e-3
+        joint = np.block([[c, c], [c, c + 0.0]])          # E = P_uu - P_us - P_su + P_ss = 0
+        state = PlannerState(state.positions, state.azimuths, state.source, state.current, state.step, state.motion,
+                             state.bearing_std, 0.0, joint)
+        h = candidate_headings(36)
+        one, post = expected_scores(state, h, 1), candidate_scores(state, "posterior", h)
+        for name in NAMES:
+            np.testing.assert_allclose(one[name], post[name], rtol=1e-9, err_msg=name)
+    with pytest.raises(InputError, match="joint_cov"):
+        expected_scores(PlannerState(state.positions, state.azimuths, state.source, state.current, 0.01), h, 5)
+
+
+def test_expected_plan_is_fast_enough():
+    """One 360-candidate plan with refinement, horizon 20: best of 5 well under 50 ms
+    (measured about 8 ms on an idle core)."""
+    import time
+
+    state = _expected_state(np.random.default_rng(9))
+    best = math.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        plan_heading(state, "posterior-d", guard=TrapGuard.off(), horizon=20, expectation=True)
+        best = min(best, time.perf_counter() - t0)
+    assert best < 0.05, best
