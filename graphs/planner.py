@@ -18,6 +18,12 @@ one vectorised numpy expression of plain float arrays:
   ``h = [-g, g]``, g = azimuth_gradient(s_hat, u_{K+1}); ``S = h P^- h^T + sigma_m^2``;
   ``c = (P^- h^T)_s``; ``Sigma+ = Sigma - c c^T / S``.
 
+Look-ahead (horizon H > 1, the posterior criteria of a straight leg of H bearings):
+:func:`lookahead_scores` at the point estimate with the poses taken as known;
+:func:`expected_scores` carries the leg's odometry noise and the robot-source correlation
+in the 4x4 joint and averages the criterion over sigma-point hypotheses of where the source
+is (:func:`expectation_hypotheses`).
+
 Reference path (``tests/planner_reference.py``): rebuild J_x / U / the information matrix
 per candidate and use SVD / pinv / inverses. Tests prove the two agree.
 """
@@ -45,7 +51,7 @@ from robustloc.graphs.criteria import (
     uncertainty_parts,
 )
 from robustloc.graphs.guard import TrapGuard
-from robustloc.graphs.models import MotionNoise, identification_row, wrap_angle
+from robustloc.graphs.models import MotionNoise, azimuth_gradient, identification_row, wrap_angle
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -134,6 +140,11 @@ class PlannerState:
         """Current 2x2 source covariance: joint_cov's source block, else U U^T (inf if K < 2)."""
         if self.joint_cov is not None:
             return self.joint_cov[2:, 2:].copy()
+        return self.uncertainty_covariance
+
+    @cached_property
+    def uncertainty_covariance(self) -> np.ndarray:
+        """U U^T (2x2, eqs. 10, 15) at the estimate, inf if J_x^T J_x is singular."""
         parts = self.uncertainty
         a = parts.normal
         det = a[0, 0] * a[1, 1] - a[0, 1] ** 2
@@ -340,7 +351,7 @@ def lookahead_scores(state: PlannerState, headings, horizon: int, names=NAMES) -
 SIGMA_KAPPA = 1.0
 
 
-def relative_sigma_points(mean, cov) -> tuple[np.ndarray, np.ndarray]:
+def sigma_points_2d(mean, cov) -> tuple[np.ndarray, np.ndarray]:
     """Unscented sigma points (5, 2) and weights (5,) of a 2-D Gaussian (mean (2,), cov 2x2).
 
     ``L`` is the lower Cholesky factor of ``cov`` in closed form (a negative pivot, from a
@@ -358,33 +369,96 @@ def relative_sigma_points(mean, cov) -> tuple[np.ndarray, np.ndarray]:
     return points, np.array([SIGMA_KAPPA / (2.0 + SIGMA_KAPPA), outer, outer, outer, outer])
 
 
-def expected_scores(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
-    """Posterior criteria after ``horizon`` bearings along a straight leg, *expected* over the
-    relative position d = s - u_K (fast path of the expected family).
+#: the farthest hypothesis of the expected family, in units of the estimated range: inverse
+#: ranges of sigma points are clipped at 1 / (MAX_RANGE_FACTOR rho_hat), and the past bearings'
+#: information at a hypothesis has a prior of that range, I / (MAX_RANGE_FACTOR rho_hat)^2
+MAX_RANGE_FACTOR = 10.0
 
-    For candidate alpha and each sigma point d_j of d ~ N(s_hat - u_K, E)
-    (:func:`relative_sigma_points`; E = P_uu - P_us - P_su + P_ss of the joint), the (u, s)
-    covariance P (4x4, joint_cov) is carried along the leg by an extended Kalman
-    prediction, k = 1..H: ``P += blkdiag(Q(alpha), 0)`` (the odometry noise of the step),
-    then the bearing from ``u_K + k r e_alpha`` with ``h = [-g, g]``,
-    ``g = azimuth_gradient`` at the hypothesised relative position ``d_j - k r e_alpha``:
-    ``S = h P h^T + sigma_m^2``, ``P -= (P h^T)(P h^T)^T / S`` (the robot-source correlation
-    is carried in P). The score of a candidate is ``sum_j w_j crit(P_ss^(j))``.
 
-    So a path is worth what it is worth on average over where the source may be: a leg
-    that is informative only if s_hat is exact (closing in on it, passing it closely)
-    scores what it scores on the hypotheses beside it. All candidates x 5 sigma points in
-    one vectorised expression per step; O(H) per candidate.
+def _psd_part(m: np.ndarray) -> np.ndarray:
+    """The positive semi-definite part of symmetric (..., 2, 2) matrices (negative eigenvalues -> 0)."""
+    lam, vec = np.linalg.eigh(0.5 * (m + np.swapaxes(m, -1, -2)))
+    return (vec * np.clip(lam, 0.0, None)[..., None, :]) @ np.swapaxes(vec, -1, -2)
+
+
+def past_bearing_covariance(sources, positions, bearing_std: float, prior_range: float) -> np.ndarray:
+    """(J, 2, 2) covariance of the source the past bearings from ``positions`` (K, 2) leave at
+    each hypothesised source (J, 2), positions known: ``(sum_i g_i g_i^T / sigma_m^2 +
+    I / prior_range^2)^-1``, g_i = azimuth_gradient(source, u_i) (the CRLB form)."""
+    g = azimuth_gradient(np.asarray(sources, dtype=float)[:, None, :], positions[None, :, :])   # (J, K, 2)
+    info = np.einsum("jka,jkb->jab", g, g) / bearing_std**2 + np.eye(2) / prior_range**2
+    return np.linalg.inv(info)
+
+
+def expectation_hypotheses(state: PlannerState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The expected family's hypotheses: relative positions d_j (5, 2), weights (5,), and
+    each one's prior joint covariance of (u_K, s) (5, 4, 4). Cached on the state.
+
+    - Where the source may be: d = s - u_K with the covariance ``C = E + U U^T`` (E of the
+      joint, U U^T the paper's uncertainty of eq. 15 when J_x^T J_x is regular: the two
+      models' uncertainties together), taken to modified polar coordinates (bearing,
+      inverse range; Aidala & Hammel 1983), where a bearings-only range uncertainty is
+      near Gaussian; unscented sigma points there (:func:`sigma_points_2d`), inverse
+      ranges clipped at 1 / (MAX_RANGE_FACTOR rho_hat), mapped back.
+    - What is known there: the joint covariance plus, on the source block, the PSD part of
+      ``C_j - C_hat``, C_x = :func:`past_bearing_covariance` at x: a hypothesis at which the
+      same past bearings would say less than at s_hat starts from that much less.
     """
-    names = check_criterion_names(names)
+    cache = state.__dict__.get("_expectation_hypotheses")
+    if cache is not None:
+        return cache
     if state.joint_cov is None:
         raise InputError("the expected family needs PlannerState.joint_cov (4x4 of u_K, s)")
+    d0 = state.source - state.current
+    rho = float(math.hypot(d0[0], d0[1]))
+    cov = _joint(state)["e"]
+    if np.all(np.isfinite(state.uncertainty_covariance)):
+        cov = cov + state.uncertainty_covariance
+    jac = np.array([[-d0[1] / rho**2, d0[0] / rho**2], [-d0[0] / rho**3, -d0[1] / rho**3]])   # d(beta, 1/rho)/dd
+    polar, weights = sigma_points_2d([math.atan2(d0[1], d0[0]), 1.0 / rho], jac @ cov @ jac.T)
+    inv_range = np.maximum(polar[:, 1], 1.0 / (MAX_RANGE_FACTOR * rho))
+    points = np.stack([np.cos(polar[:, 0]), np.sin(polar[:, 0])], axis=1) / inv_range[:, None]
+    past = past_bearing_covariance(np.vstack([state.source, state.current + points]), state.positions,
+                                   state.bearing_std, MAX_RANGE_FACTOR * rho)
+    priors = np.array(np.broadcast_to(state.joint_cov, (points.shape[0], 4, 4)))
+    priors[:, 2:, 2:] += _psd_part(past[1:] - past[0])
+    cache = (points, weights, priors)
+    state.__dict__["_expectation_hypotheses"] = cache          # cache only; the state stays immutable
+    return cache
+
+
+def expected_scores(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
+    """Posterior criteria after ``horizon`` bearings along a straight leg, *expected* over
+    where the source may be (fast path of the expected family): :func:`leg_scores` over the
+    hypotheses of :func:`expectation_hypotheses`.
+
+    So a path is worth what it is worth on average over the source's hypotheses: a leg that
+    is informative only if s_hat is exact (down the line of sight onto a wrong estimate,
+    closing in on it) scores what it scores on the hypotheses beside and beyond it, where
+    it tells little.
+    """
+    return leg_scores(state, headings, horizon, *expectation_hypotheses(state), names)
+
+
+def leg_scores(state: PlannerState, headings, horizon: int, points, weights, priors, names=NAMES) -> dict[str, np.ndarray]:
+    """Expected posterior criteria of straight legs under weighted hypotheses (vectorised).
+
+    For candidate alpha and hypothesis j (relative position d_j = s - u_K, (J, 2); weight
+    w_j, (J,); prior joint covariance P_j of (u_K, s), (J, 4, 4)), P is carried along the
+    leg by an extended Kalman prediction, k = 1..H: ``P += blkdiag(Q(alpha), 0)`` (the
+    odometry noise of the step), then the bearing from ``u_K + k r e_alpha`` with
+    ``h = [-g, g]``, g = azimuth_gradient at ``d_j - k r e_alpha``: ``S = h P h^T +
+    sigma_m^2``, ``P -= (P h^T)(P h^T)^T / S`` (the robot-source correlation is carried in
+    P). Score: ``sum_j w_j crit(P_ss^(j))``. All candidates x hypotheses in one expression
+    per step; O(H J) per candidate.
+    """
+    names = check_criterion_names(names)
     a = np.asarray(headings, dtype=float).reshape(-1)
-    points, weights = relative_sigma_points(state.source - state.current, _joint(state)["e"])
+    points, weights, priors = (np.asarray(x, dtype=float) for x in (points, weights, priors))
     cos_a, sin_a = np.cos(a)[:, None], np.sin(a)[:, None]
     q11, q12, q22 = state.motion.step_covariance_terms(cos_a, sin_a, state.step)    # (n, 1)
-    # P entry-major, (4, 4, n, J): every entry one contiguous array over candidates x points
-    p = np.array(np.broadcast_to(state.joint_cov[:, :, None, None], (4, 4, a.size, points.shape[0])))
+    # P entry-major, (4, 4, n, J): every entry one contiguous array over candidates x hypotheses
+    p = np.array(np.broadcast_to(priors.transpose(1, 2, 0)[:, :, None, :], (4, 4, a.size, points.shape[0])))
     var_m = state.bearing_std ** 2
     floor = 1e-24 * max(float(np.sum((state.source - state.current) ** 2)), state.step ** 2)
     px, py = points[None, :, 0], points[None, :, 1]

@@ -20,7 +20,14 @@ from robustloc.graphs.criteria import (
 )
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import azimuth, azimuth_gradient, identification_row
-from robustloc.graphs.planner import SIGMA_KAPPA, PlannerState, PlanResult, plan_with_scorer, scorer_for
+from robustloc.graphs.planner import (
+    MAX_RANGE_FACTOR,
+    SIGMA_KAPPA,
+    PlannerState,
+    PlanResult,
+    plan_with_scorer,
+    scorer_for,
+)
 
 
 def reference_scores(state: PlannerState, family: str, headings, names=NAMES) -> dict[str, np.ndarray]:
@@ -72,20 +79,50 @@ def lookahead_scores_reference(state: PlannerState, headings, horizon: int, name
     return {n: np.array(out[n]) for n in names}
 
 
-def expected_scores_reference(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
-    """:func:`expected_scores` rebuilt per candidate and sigma point in batch form: sigma
-    points from ``np.linalg.cholesky`` of the relative covariance, then the information
-    matrix of (u_K, s, u_{K+1}, ..., u_{K+H}) -- the prior inv(joint_cov), H odometry
-    factors ``u_{K+k} - u_{K+k-1} ~ N(r e_alpha, Q(alpha))`` and H bearing factors
-    linearised at the hypothesised relative positions -- inverted whole (tests). Needs an
-    invertible joint_cov and motion noise with both bounds > 0."""
+def expectation_hypotheses_reference(state: PlannerState):
+    """:func:`expectation_hypotheses` spelled out: U U^T from the explicit U, the polar
+    Jacobian and sigma points with ``np.linalg.cholesky``, the past bearings' information
+    summed bearing by bearing, the PSD part by ``np.linalg.eigh`` (tests)."""
     p = state.joint_cov
-    rel = p[:2, :2] - p[:2, 2:] - p[2:, :2] + p[2:, 2:]
-    chol = np.linalg.cholesky(rel)
+    cov = p[:2, :2] - p[:2, 2:] - p[2:, :2] + p[2:, 2:]
+    umat = uncertainty_matrix(state.source, state.positions, state.azimuths, state.motion, state.bearing_std,
+                              state.model_sigma, step_covs=state.step_covs)
+    cov = cov + umat @ umat.T
     d0 = state.source - state.current
+    rho = float(np.linalg.norm(d0))
+    jac = np.vstack([azimuth_gradient(d0, np.zeros(2)), -d0 / rho**3])      # d(bearing, 1/range) / dd
+    chol = np.linalg.cholesky(jac @ cov @ jac.T)
+    mean = np.array([math.atan2(d0[1], d0[0]), 1.0 / rho])
     c = math.sqrt(2.0 + SIGMA_KAPPA)
-    points = [d0, d0 + c * chol[:, 0], d0 - c * chol[:, 0], d0 + c * chol[:, 1], d0 - c * chol[:, 1]]
+    polar = [mean, mean + c * chol[:, 0], mean - c * chol[:, 0], mean + c * chol[:, 1], mean - c * chol[:, 1]]
     weights = [SIGMA_KAPPA / (2.0 + SIGMA_KAPPA)] + [1.0 / (2.0 * (2.0 + SIGMA_KAPPA))] * 4
+    r_max = MAX_RANGE_FACTOR * rho
+    points = [np.array([math.cos(b), math.sin(b)]) / max(i, 1.0 / r_max) for b, i in polar]
+
+    def past(src):
+        info = np.eye(2) / r_max**2
+        for u in state.positions:
+            g = azimuth_gradient(src, u)
+            info = info + np.outer(g, g) / state.bearing_std**2
+        return np.linalg.inv(info)
+
+    at_estimate = past(state.source)
+    priors = []
+    for d_j in points:
+        lam, vec = np.linalg.eigh(past(state.current + d_j) - at_estimate)
+        prior = p.copy()
+        prior[2:, 2:] += vec @ np.diag(np.clip(lam, 0.0, None)) @ vec.T
+        priors.append(prior)
+    return points, weights, priors
+
+
+def expected_scores_reference(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
+    """:func:`expected_scores` rebuilt per candidate and hypothesis in batch form: the
+    information matrix of (u_K, s, u_{K+1}, ..., u_{K+H}) -- the hypothesis' prior inverted,
+    H odometry factors ``u_{K+k} - u_{K+k-1} ~ N(r e_alpha, Q(alpha))`` and H bearing
+    factors linearised at the hypothesised relative positions -- inverted whole (tests).
+    Needs motion noise with both bounds > 0."""
+    points, weights, priors = expectation_hypotheses_reference(state)
     n = 4 + 2 * horizon
 
     def pose(k):                      # columns of u_{K+k} in the batch state
@@ -96,9 +133,9 @@ def expected_scores_reference(state: PlannerState, headings, horizon: int, names
         e_a = np.array([math.cos(alpha), math.sin(alpha)])
         q_inv = np.linalg.inv(state.motion.step_covariance(alpha, state.step))
         total = {name: 0.0 for name in out}
-        for d_j, w_j in zip(points, weights):
+        for d_j, w_j, prior in zip(points, weights, priors):
             info = np.zeros((n, n))
-            info[:4, :4] = np.linalg.inv(p)
+            info[:4, :4] = np.linalg.inv(prior)
             for k in range(1, horizon + 1):
                 a = np.zeros((2, n))
                 a[:, pose(k - 1)] = -np.eye(2)
@@ -111,8 +148,8 @@ def expected_scores_reference(state: PlannerState, headings, horizon: int, names
                 info += np.outer(h, h) / state.bearing_std**2
             for name, v in covariance_criteria(np.linalg.inv(info)[2:4, 2:4]).items():
                 total[name] += w_j * float(v)
-        for name in out:
-            out[name].append(total[name])
+        for name, value in total.items():
+            out[name].append(value)
     return {name: np.array(out[name]) for name in names}
 
 

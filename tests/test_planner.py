@@ -15,9 +15,11 @@ from robustloc.graphs.planner import (
     PlannerState,
     candidate_headings,
     candidate_scores,
+    expectation_hypotheses,
     expected_scores,
+    leg_scores,
     plan_heading,
-    relative_sigma_points,
+    sigma_points_2d,
 )
 from planner_reference import (
     expected_scores_reference,
@@ -349,32 +351,41 @@ def test_expected_fast_matches_batch_reference(seed):
 
 
 def test_expected_sigma_points_and_the_one_step_posterior():
-    """The sigma points have the relative position's mean and covariance; with no relative
-    uncertainty (s and u_K perfectly correlated) and one step, the expected family is the
-    greedy posterior family's one-step score (the same Kalman update)."""
+    """The sigma points have the Gaussian's mean and covariance; the leg recursion under one
+    hypothesis at the estimate with the joint as its prior, one step ahead, is the greedy
+    posterior family's one-step score (the same Kalman update)."""
     rng = np.random.default_rng(5)
     a = rng.normal(size=(2, 2))
     cov = a @ a.T
-    pts, w = relative_sigma_points([0.3, -0.2], cov)
+    pts, w = sigma_points_2d([0.3, -0.2], cov)
     assert w.sum() == pytest.approx(1.0)
     np.testing.assert_allclose(w @ pts, [0.3, -0.2], atol=1e-15)
     dev = pts - w @ pts
     np.testing.assert_allclose((w[:, None] * dev).T @ dev, cov, rtol=1e-12)
+    h = candidate_headings(36)
     for _ in range(10):
         state = _expected_state(rng)
-        b = rng.normal(size=(2, 2))
-        c = b @ b.T * 1e-3
-        joint = np.block([[c, c], [c, c + 0.0]])          # E = P_uu - P_us - P_su + P_ss = 0
-        state = PlannerState(state.positions, state.azimuths, state.source, state.current, state.step, state.motion,
-                             state.bearing_std, 0.0, joint)
-        h = candidate_headings(36)
-        one, post = expected_scores(state, h, 1), candidate_scores(state, "posterior", h)
+        one = leg_scores(state, h, 1, [state.source - state.current], [1.0], [state.joint_cov])
+        post = candidate_scores(state, "posterior", h)
         for name in NAMES:
             np.testing.assert_allclose(one[name], post[name], rtol=1e-9, err_msg=name)
     with pytest.raises(InputError, match="joint_cov"):
         expected_scores(PlannerState(state.positions, state.azimuths, state.source, state.current, 0.01), h, 5)
 
 
+def test_expected_hypotheses_reach_beyond_an_overconfident_estimate():
+    """Bearings from a short baseline, an estimate too close and a joint far too sure of it:
+    the hypotheses still reach several times farther along the line of sight, and start
+    from less knowledge there."""
+    src_true, u = np.array([0.0, 1.0]), np.stack([np.arange(8) * 0.01, np.zeros(8)], 1)
+    az = azimuth(src_true, u) + np.array([0.05, -0.1, 0.08, -0.02, 0.1, -0.09, 0.03, 0.0])
+    joint = np.diag([1e-8, 1e-8, 1e-4, 1e-4])                   # 1 cm: NEES ~ 10^4 at the truth
+    state = PlannerState(u, az, np.array([0.07, 0.2]), u[-1], 0.01, MotionNoise(), PAPER.bearing_std, 0.0, joint)
+    points, _, priors = expectation_hypotheses(state)
+    ranges = np.hypot(points[:, 0], points[:, 1])
+    assert ranges.max() > 3 * ranges[0]
+    far = int(np.argmax(ranges))
+    assert np.trace(priors[far][2:, 2:]) > 10 * np.trace(joint[2:, 2:])
 def test_expected_plan_is_fast_enough():
     """One 360-candidate plan with refinement, horizon 20: best of 5 well under 50 ms
     (measured about 8 ms on an idle core)."""

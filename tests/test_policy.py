@@ -96,6 +96,19 @@ def test_identification_is_never_guarded_and_the_guard_binds_the_others():
     assert next_heading(k, parse_rule("posterior-d", guard=False)).mode == "plan"
 
 
+def test_the_expected_family_is_never_guarded():
+    """expected-*: a horizon of LOOKAHEAD_HORIZON, posterior criteria, the joint needed; the
+    guard flag changes nothing (no warm-up at 2 bearings, no line-of-sight exclusion)."""
+    rule = parse_rule("expected-o1")
+    assert (rule.name, rule.horizon, rule.criterion.key, rule.needs_joint) == \
+        ("expected-d", LOOKAHEAD_HORIZON, "posterior-d", True)
+    k = _know(joint_cov=np.diag([1e-8, 1e-8, 0.04, 0.04]))
+    for name in ("expected-d", "expected-a"):
+        on, off = next_heading(k, parse_rule(name, guard=True)), next_heading(k, parse_rule(name, guard=False))
+        assert on == off and on.mode == "plan" and on.used == rule.criterion.key[:-1] + name[-1]
+    assert next_heading(_know(), "expected-a").mode == "fallback-identification"
+
+
 def test_baselines():
     rng = np.random.default_rng(3)
     k = _know(step_index=5, reference_range=2.0)
