@@ -25,6 +25,7 @@ from robustloc.errors import ObservabilityError
 from robustloc.graphs.criteria import NAMES, Criterion, pseudo_linear_estimate
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import azimuth, azimuth_gradient, motion_step, wrap_angle
+from robustloc.graphs.policy import LOOKAHEAD_HORIZON
 from robustloc.graphs.planner import (
     PlannerState,
     candidate_headings,
@@ -132,11 +133,22 @@ def main() -> int:
     print(f"{'criterion':20s}{'fast deg':>10s}{'ref deg':>10s}{'max rel diff':>14s}  same")
     for key, fd, rd, rel, ok in rows:
         print(f"{key:20s}{fd:10.1f}{rd:10.1f}{rel:14.2e}  {ok}")
+    # one whole plan (360 candidates + refinement, guard off) of the horizon rules, fresh state each time
+    plan_us = {}
+    for label, expectation in (("lookahead-d", False), ("expected-d", True)):
+        def plan(expectation=expectation):
+            st = PlannerState(state.positions, state.azimuths, state.source, state.current, state.step,
+                              state.motion, state.bearing_std, state.model_sigma, state.joint_cov)
+            return plan_heading(st, "posterior-d", guard=TrapGuard.off(), horizon=LOOKAHEAD_HORIZON,
+                                expectation=expectation)
+        plan_us[label] = _median_us(plan, 30)
+        print(f"one {label} plan (horizon {LOOKAHEAD_HORIZON}, 360 candidates + refinement): {plan_us[label]:.0f} us")
     speedup = min(ref_us[f] / fast_us[f] for f in fast_us)
     print(json.dumps({"speedup": round(speedup, 1), "fast_us": round(max(fast_us.values()), 1),
                       "same_choice": bool(same), "candidates": 360, "steps": state.n_bearings,
                       "fast_us_by_family": {k: round(v, 1) for k, v in fast_us.items()},
-                      "reference_us_by_family": {k: round(v, 0) for k, v in ref_us.items()}}))
+                      "reference_us_by_family": {k: round(v, 0) for k, v in ref_us.items()},
+                      "plan_us_by_rule": {k: round(v, 0) for k, v in plan_us.items()}}))
     return 0
 
 

@@ -109,6 +109,28 @@ def test_the_expected_family_is_never_guarded():
     assert next_heading(_know(), "expected-a").mode == "fallback-identification"
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize(("rule", "standoff_steps"), [("expected-d", 0.0), ("expected-a", 10.0)])
+def test_the_expected_rules_need_no_guard(rule, standoff_steps):
+    """paper-2016, graph estimator, 12 runs of 120 steps paired with identification-d (the
+    same noise in run i), the guard flag off: no run diverges (final error > 0.5 m), the
+    rule wins at least 10 of 12 (two-sided sign test p = 0.039), and expected-a never comes
+    within the guard's standoff floor (10 steps) of the source (expected-d does close in,
+    docs/policy.md). Seed 5: neither the development runs nor the measured ones."""
+    from robustloc.sim.compare_run import RunSpec, simulate_run
+
+    err = {}
+    for name in (rule, "identification-d"):
+        res = [simulate_run(RunSpec(PAPER, name, "graph", run, 5, 120, guard=False)) for run in range(12)]
+        err[name] = np.array([r.rows[-1][9] for r in res])
+        if name == rule:
+            closest = min(row[13] for r in res for row in r.rows)
+    assert np.all(np.isfinite(err[rule])) and np.all(err[rule] < 0.5), err[rule]
+    assert closest > standoff_steps * PAPER.step, closest
+    wins = int(np.sum(err[rule] < err["identification-d"]))
+    assert wins >= 10, (wins, err)
+
+
 def test_baselines():
     rng = np.random.default_rng(3)
     k = _know(step_index=5, reference_range=2.0)
