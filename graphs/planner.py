@@ -448,9 +448,13 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
     leg by an extended Kalman prediction, k = 1..H: ``P += blkdiag(Q(alpha), 0)`` (the
     odometry noise of the step), then the bearing from ``u_K + k r e_alpha`` with
     ``h = [-g, g]``, g = azimuth_gradient at ``d_j - k r e_alpha``: ``S = h P h^T +
-    sigma_m^2``, ``P -= (P h^T)(P h^T)^T / S`` (the robot-source correlation is carried in
-    P). Score: ``sum_j w_j crit(P_ss^(j))``. All candidates x hypotheses in one expression
-    per step; O(H J) per candidate.
+    sigma_m^2 + tr(H E H E) / 2``, ``P -= (P h^T)(P h^T)^T / S`` (the robot-source
+    correlation is carried in P). The last term of S is the variance of the azimuth's
+    second-order term for d ~ N(., E), E = cov(s - u) from P, H the azimuth's Hessian in d
+    (second-order filter; Bar-Shalom et al. 2001, §10.3): negligible while rho^2 >> tr E, it
+    makes a bearing taken within the relative uncertainty of the source worth little, as it
+    is to a Gaussian estimator. Score: ``sum_j w_j crit(P_ss^(j))``. All candidates x
+    hypotheses in one expression per step; O(H J) per candidate.
     """
     names = check_criterion_names(names)
     a = np.asarray(headings, dtype=float).reshape(-1)
@@ -473,7 +477,13 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
         gx, gy = -dy * inv_rho2, dx * inv_rho2
         dd = p[:, 2:] - p[:, :2]                                            # P h^T = (P_.s - P_.u) g
         ph = dd[:, 0] * gx + dd[:, 1] * gy                                  # (4, n, J)
-        ph /= np.sqrt((ph[2] - ph[0]) * gx + (ph[3] - ph[1]) * gy + var_m)  # / sqrt(S)
+        e11, e12, e22 = dd[2, 0] - dd[0, 0], dd[2, 1] - dd[0, 1], dd[3, 1] - dd[1, 1]   # E = cov(s - u)
+        h11 = 2.0 * dx * dy * inv_rho2 * inv_rho2                           # Hessian of the azimuth in d
+        h12 = (dy * dy - dx * dx) * inv_rho2 * inv_rho2
+        m11, m12 = h11 * e11 + h12 * e12, h11 * e12 + h12 * e22             # H E
+        m21, m22 = h12 * e11 - h11 * e12, h12 * e12 - h11 * e22
+        second = 0.5 * (m11 * m11 + 2.0 * m12 * m21 + m22 * m22)            # tr(H E H E) / 2
+        ph /= np.sqrt((ph[2] - ph[0]) * gx + (ph[3] - ph[1]) * gy + var_m + second)   # / sqrt(S)
         p -= ph[:, None] * ph[None, :]
     crit = covariance_criteria_2x2(p[2, 2], p[2, 3], p[3, 3], names)
     return {name: crit[name] @ weights for name in names}

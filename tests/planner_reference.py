@@ -120,7 +120,8 @@ def expected_scores_reference(state: PlannerState, headings, horizon: int, names
     """:func:`expected_scores` rebuilt per candidate and hypothesis in batch form: the
     information matrix of (u_K, s, u_{K+1}, ..., u_{K+H}) -- the hypothesis' prior inverted,
     H odometry factors ``u_{K+k} - u_{K+k-1} ~ N(r e_alpha, Q(alpha))`` and H bearing
-    factors linearised at the hypothesised relative positions -- inverted whole (tests).
+    factors linearised at the hypothesised relative positions, each with its variance
+    sigma_m^2 + tr(H E H E) / 2 at the E of the information so far -- inverted whole (tests).
     Needs motion noise with both bounds > 0."""
     points, weights, priors = expectation_hypotheses_reference(state)
     n = 4 + 2 * horizon
@@ -141,11 +142,22 @@ def expected_scores_reference(state: PlannerState, headings, horizon: int, names
                 a[:, pose(k - 1)] = -np.eye(2)
                 a[:, pose(k)] = np.eye(2)
                 info += a.T @ q_inv @ a
-                g = azimuth_gradient(d_j - k * state.step * e_a, np.zeros(2))
+                d = d_j - k * state.step * e_a
+                g = azimuth_gradient(d, np.zeros(2))
                 h = np.zeros(n)
                 h[pose(k)] = -g
                 h[2:4] = g
-                info += np.outer(h, h) / state.bearing_std**2
+                # second-order term: E = cov(s - u_{K+k}) of the factors so far, H the Hessian
+                m = 4 + 2 * k                 # the variables so far (the later ones are unconstrained)
+                t = np.zeros((2, m))
+                t[:, 2:4] = np.eye(2)
+                t[:, pose(k)] = -np.eye(2)
+                rel = t @ np.linalg.inv(info[:m, :m]) @ t.T
+                rho2 = float(d @ d)
+                hess = np.array([[2 * d[0] * d[1], d[1] ** 2 - d[0] ** 2],
+                                 [d[1] ** 2 - d[0] ** 2, -2 * d[0] * d[1]]]) / rho2**2
+                var = state.bearing_std**2 + 0.5 * np.trace(hess @ rel @ hess @ rel)
+                info += np.outer(h, h) / var
             for name, v in covariance_criteria(np.linalg.inv(info)[2:4, 2:4]).items():
                 total[name] += w_j * float(v)
         for name, value in total.items():

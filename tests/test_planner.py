@@ -353,7 +353,8 @@ def test_expected_fast_matches_batch_reference(seed):
 def test_expected_sigma_points_and_the_one_step_posterior():
     """The sigma points have the Gaussian's mean and covariance; the leg recursion under one
     hypothesis at the estimate with the joint as its prior, one step ahead, is the greedy
-    posterior family's one-step score (the same Kalman update)."""
+    posterior family's one-step score (the same Kalman update) when s - u_K is known (E = 0,
+    so the second-order term vanishes), and takes less from the bearing when it is not."""
     rng = np.random.default_rng(5)
     a = rng.normal(size=(2, 2))
     cov = a @ a.T
@@ -366,7 +367,13 @@ def test_expected_sigma_points_and_the_one_step_posterior():
     for _ in range(10):
         state = _expected_state(rng)
         one = leg_scores(state, h, 1, [state.source - state.current], [1.0], [state.joint_cov])
-        post = candidate_scores(state, "posterior", h)
+        assert np.all(one["a"] >= candidate_scores(state, "posterior", h)["a"] * (1 - 1e-12))
+        b = rng.normal(size=(2, 2))
+        c = b @ b.T * 1e-3
+        known = PlannerState(state.positions, state.azimuths, state.source, state.current, state.step,
+                             state.motion, state.bearing_std, 0.0, np.block([[c, c], [c, c]]))
+        one = leg_scores(known, h, 1, [known.source - known.current], [1.0], [known.joint_cov])
+        post = candidate_scores(known, "posterior", h)
         for name in NAMES:
             np.testing.assert_allclose(one[name], post[name], rtol=1e-9, err_msg=name)
     with pytest.raises(InputError, match="joint_cov"):
@@ -387,14 +394,14 @@ def test_expected_hypotheses_reach_beyond_an_overconfident_estimate():
     far = int(np.argmax(ranges))
     assert np.trace(priors[far][2:, 2:]) > 10 * np.trace(joint[2:, 2:])
 def test_expected_plan_is_fast_enough():
-    """One 360-candidate plan with refinement, horizon 20: best of 5 well under 50 ms
-    (measured about 8 ms on an idle core)."""
+    """One 360-candidate plan with refinement, horizon 20: best of 5 under 50 ms of CPU time
+    (process time, so that other processes on a loaded machine do not count)."""
     import time
 
     state = _expected_state(np.random.default_rng(9))
     best = math.inf
     for _ in range(5):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         plan_heading(state, "posterior-d", guard=TrapGuard.off(), horizon=20, expectation=True)
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     assert best < 0.05, best
