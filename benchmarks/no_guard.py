@@ -14,6 +14,9 @@ noise in both, so runs pair across directories; a rule the guard binds is named
   one-sided 95 % upper bound on the divergence rate (Clopper-Pearson; 3/n for 0 of n);
 - the closest approach to the true source over the whole run: minimum over runs, 5th
   percentile, and the count of runs closer than 10 steps (the guard's standoff floor);
+  in brackets those of them *blind*: the estimate's error at that step at least the
+  distance (the robot on the source without knowing it: the trap), as opposed to homing
+  in on a source already located to better than the distance;
 - NEES of the final estimate: mean, median, and the share above the chi^2_2 99 % quantile.
 
 Prints a markdown table.
@@ -39,15 +42,17 @@ STANDOFF_STEPS = 10                # the trap guard's standoff floor, in steps
 
 
 def read_runs(path: Path) -> dict[str, dict[str, np.ndarray]]:
-    """strategy -> {"error" (runs,), "nees" (runs,), "closest" (runs,), "range0" (runs,)} at the last step."""
+    """strategy -> {"run", "error", "nees" (at the last step), "closest" (the run's least distance
+    to the true source), "range0" (at step 1), "error_at_closest" (the estimate's error there)}, (runs,) each."""
     rows: dict[str, dict[int, list]] = {}
     with open(path / "runs.csv", newline="") as f:
         table = list(csv.DictReader(f))
     for r in table:
         runs = rows.setdefault(r["strategy"], {})
-        run = runs.setdefault(int(r["run"]), [0, math.nan, math.nan, math.inf, math.nan])
+        run = runs.setdefault(int(r["run"]), [0, math.nan, math.nan, math.inf, math.nan, math.nan])
         step, dist = int(r["step"]), float(r["distance"])
-        run[3] = min(run[3], dist)
+        if dist < run[3]:
+            run[3], run[5] = dist, float(r["error"])
         if step == 1:
             run[4] = dist
         if step >= run[0]:
@@ -56,7 +61,8 @@ def read_runs(path: Path) -> dict[str, dict[str, np.ndarray]]:
     for s, runs in rows.items():
         order = sorted(runs)
         a = np.array([runs[i] for i in order], dtype=float)
-        out[s] = {"run": np.array(order), "error": a[:, 1], "nees": a[:, 2], "closest": a[:, 3], "range0": a[:, 4]}
+        out[s] = {"run": np.array(order), "error": a[:, 1], "nees": a[:, 2], "closest": a[:, 3], "range0": a[:, 4],
+                  "error_at_closest": a[:, 5]}
     return out
 
 
@@ -102,7 +108,7 @@ def main(argv=None) -> int:
     base = data[args.baseline]
     rng = np.random.default_rng(0)
     print(f"| strategy | paired ratio to {args.baseline}, median [95 % CI] | wins (sign-test p) | divergent "
-          f"(95 % upper rate) | closest approach min / p5, m | runs < {STANDOFF_STEPS} steps | NEES mean / median / > chi2 99 % |")
+          f"(95 % upper rate) | closest approach min / p5, m | runs < {STANDOFF_STEPS} steps (of them blind) | NEES mean / median / > chi2 99 % |")
     print("|---|---|---|---|---|---|---|")
     for s, v in data.items():
         if not np.array_equal(v["run"], base["run"]):
@@ -113,11 +119,13 @@ def main(argv=None) -> int:
         lo, hi = bootstrap_ci(ratio, np.median, rng)
         wins, ties = int(np.sum(err < base["error"])), int(np.sum(err == base["error"]))
         div = int(np.sum(~np.isfinite(v["error"]) | (v["error"] > 0.5 * v["range0"])))
-        close = int(np.sum(v["closest"] < STANDOFF_STEPS * step))
+        near = v["closest"] < STANDOFF_STEPS * step
+        close = int(np.sum(near))
+        blind = int(np.sum(near & ~(v["error_at_closest"] < v["closest"])))
         nees = v["nees"][np.isfinite(v["nees"])]
         print(f"| {s} | {np.median(ratio):.3f} [{lo:.3f}, {hi:.3f}] | {wins}/{n} ({sign_test_p(wins, n - ties) if ties < n else math.nan:.2g}) | "
               f"{div}/{n} ({upper_rate(div, n):.3f}) | {v['closest'].min():.3g} / {np.percentile(v['closest'], 5):.3g} | "
-              f"{close}/{n} | {np.mean(nees):.2f} / {np.median(nees):.2f} / {np.mean(nees > CHI2_2_99):.2f} |")
+              f"{close}/{n} ({blind}) | {np.mean(nees):.2f} / {np.median(nees):.2f} / {np.mean(nees > CHI2_2_99):.2f} |")
     return 0
 
 
