@@ -346,9 +346,11 @@ def lookahead_scores(state: PlannerState, headings, horizon: int, names=NAMES) -
     return covariance_criteria_2x2(iyy / det, -ixy / det, ixx / det, names)
 
 
-#: Julier's kappa = 3 - n for the n = 2 relative position: sigma points d_hat and
-#: d_hat +- sqrt(n + kappa) L e_i (L L^T = E), weights kappa / (n + kappa) and 1 / (2 (n + kappa))
+#: Julier's kappa = 3 - n for n = 2 (sigma_points_2d): the mean and mean +- sqrt(n + kappa) L e_i
+#: (L L^T = cov), weights kappa / (n + kappa) and 1 / (2 (n + kappa))
 SIGMA_KAPPA = 1.0
+#: hypotheses the expected family scores each candidate under (the sigma points of sigma_points_2d)
+EXPECTATION_HYPOTHESES = 5
 
 
 def sigma_points_2d(mean, cov) -> tuple[np.ndarray, np.ndarray]:

@@ -49,7 +49,7 @@ from robustloc.errors import InputError
 from robustloc.graphs.criteria import NAMES, parse_criterion
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, wrap_angle
-from robustloc.graphs.planner import PlannerState, plan_heading
+from robustloc.graphs.planner import EXPECTATION_HYPOTHESES, PlannerState, plan_heading
 
 #: bearings scored ahead by the lookahead and expected families (graphs.planner.lookahead_scores,
 #: expected_scores)
@@ -104,6 +104,12 @@ class Rule:
     def horizon(self) -> int:
         """Bearings scored ahead: LOOKAHEAD_HORIZON for the lookahead and expected families, else 1."""
         return LOOKAHEAD_HORIZON if self.family in AHEAD_FAMILIES else 1
+
+    @property
+    def scored_bearings(self) -> int:
+        """Predicted bearings scored per candidate heading: the horizon, times the
+        EXPECTATION_HYPOTHESES of the expected family (the planner's work per candidate)."""
+        return self.horizon * (EXPECTATION_HYPOTHESES if self.family == "expected" else 1)
 
     @property
     def criterion(self):

@@ -36,7 +36,8 @@ from robustloc.scenario_files import load_mission
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("graph", "implicit")
-#: the planner's bounds: candidate headings, and candidates x horizon (scored bearings) a
+#: the planner's bounds: candidate headings, and candidates x bearings scored per candidate
+#: (policy.Rule.scored_bearings: the horizon, times the hypotheses of the expected family) a
 #: plan; at the bound a plan takes about 10 ms and 10-20 MB (``python benchmarks/planner.py``)
 MAX_CANDIDATES = 36_000
 PLAN_BUDGET = 144_000
@@ -169,10 +170,11 @@ def _validate(c: ServiceConfig) -> None:
     except InputError as exc:
         raise ConfigError(f"criterion: {exc}") from exc
     object.__setattr__(c, "criterion", key)
-    horizon = parse_rule(key).horizon
-    work = c.candidates * horizon
+    per_candidate = parse_rule(key).scored_bearings
+    work = c.candidates * per_candidate
     if work > PLAN_BUDGET:
-        raise ConfigError(f"candidates {c.candidates} x horizon {horizon} of {key} = {work} exceeds "
+        raise ConfigError(f"candidates {c.candidates} x {per_candidate} bearings scored per candidate by {key} "
+                          f"= {work} exceeds "
                           f"the planner's budget of {PLAN_BUDGET} scored bearings a plan (one plan <= 50 ms, <= 64 MB)")
     if c.on_complete not in ON_COMPLETE:
         raise ConfigError(f"on_complete must be one of {', '.join(ON_COMPLETE)}, got {c.on_complete!r}")

@@ -12,6 +12,7 @@ from robustloc.graphs.criteria import NAMES, Criterion, all_criteria, pseudo_lin
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import MotionNoise, azimuth, motion_step, wrap_angle
 from robustloc.graphs.planner import (
+    EXPECTATION_HYPOTHESES,
     PlannerState,
     candidate_headings,
     candidate_scores,
@@ -359,7 +360,7 @@ def test_expected_sigma_points_and_the_one_step_posterior():
     a = rng.normal(size=(2, 2))
     cov = a @ a.T
     pts, w = sigma_points_2d([0.3, -0.2], cov)
-    assert w.sum() == pytest.approx(1.0)
+    assert pts.shape == (EXPECTATION_HYPOTHESES, 2) and w.sum() == pytest.approx(1.0)
     np.testing.assert_allclose(w @ pts, [0.3, -0.2], atol=1e-15)
     dev = pts - w @ pts
     np.testing.assert_allclose((w[:, None] * dev).T @ dev, cov, rtol=1e-12)

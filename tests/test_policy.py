@@ -107,6 +107,12 @@ def test_the_expected_family_is_never_guarded():
         on, off = next_heading(k, parse_rule(name, guard=True)), next_heading(k, parse_rule(name, guard=False))
         assert on == off and on.mode == "plan" and on.used == rule.criterion.key[:-1] + name[-1]
     assert next_heading(_know(), "expected-a").mode == "fallback-identification"
+    # the service's plan budget counts the hypotheses: 5 x 20 bearings scored per candidate
+    from robustloc.service.config import PLAN_BUDGET
+    assert rule.scored_bearings == 5 * LOOKAHEAD_HORIZON
+    assert ServiceConfig(criterion="expected-d", candidates=PLAN_BUDGET // rule.scored_bearings).criterion == "expected-d"
+    with pytest.raises(ConfigError, match="budget"):
+        ServiceConfig(criterion="expected-d", candidates=PLAN_BUDGET // LOOKAHEAD_HORIZON)
 
 
 @pytest.mark.slow
