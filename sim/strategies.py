@@ -34,5 +34,5 @@ def parse_strategies(text: str | None) -> tuple[str, ...]:
 
 
 def family(name: str) -> str:
-    """"identification" / "uncertainty" / "posterior" / "lookahead" / "paper" / "baseline"."""
+    """"identification" / "uncertainty" / "posterior" / "lookahead" / "expected" / "paper" / "baseline"."""
     return parse_rule(name).family

@@ -20,7 +20,14 @@ from robustloc.graphs.criteria import (
 )
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import azimuth, azimuth_gradient, identification_row
-from robustloc.graphs.planner import PlannerState, PlanResult, plan_with_scorer, scorer_for
+from robustloc.graphs.planner import (
+    MAX_RANGE_FACTOR,
+    SIGMA_KAPPA,
+    PlannerState,
+    PlanResult,
+    plan_with_scorer,
+    scorer_for,
+)
 
 
 def reference_scores(state: PlannerState, family: str, headings, names=NAMES) -> dict[str, np.ndarray]:
@@ -72,8 +79,96 @@ def lookahead_scores_reference(state: PlannerState, headings, horizon: int, name
     return {n: np.array(out[n]) for n in names}
 
 
+def expectation_hypotheses_reference(state: PlannerState):
+    """:func:`expectation_hypotheses` spelled out: U U^T from the explicit U, the polar
+    Jacobian and sigma points with ``np.linalg.cholesky``, the past bearings' information
+    summed bearing by bearing, the PSD part by ``np.linalg.eigh`` (tests)."""
+    p = state.joint_cov
+    cov = p[:2, :2] - p[:2, 2:] - p[2:, :2] + p[2:, 2:]
+    umat = uncertainty_matrix(state.source, state.positions, state.azimuths, state.motion, state.bearing_std,
+                              state.model_sigma, step_covs=state.step_covs)
+    cov = cov + umat @ umat.T
+    d0 = state.source - state.current
+    rho = float(np.linalg.norm(d0))
+    jac = np.vstack([azimuth_gradient(d0, np.zeros(2)), -d0 / rho**3])      # d(bearing, 1/range) / dd
+    chol = np.linalg.cholesky(jac @ cov @ jac.T)
+    mean = np.array([math.atan2(d0[1], d0[0]), 1.0 / rho])
+    c = math.sqrt(2.0 + SIGMA_KAPPA)
+    polar = [mean, mean + c * chol[:, 0], mean - c * chol[:, 0], mean + c * chol[:, 1], mean - c * chol[:, 1]]
+    weights = [SIGMA_KAPPA / (2.0 + SIGMA_KAPPA)] + [1.0 / (2.0 * (2.0 + SIGMA_KAPPA))] * 4
+    r_max = MAX_RANGE_FACTOR * rho
+    points = [np.array([math.cos(b), math.sin(b)]) / max(i, 1.0 / r_max) for b, i in polar]
+
+    def past(src):
+        info = np.eye(2) / r_max**2
+        for u in state.positions:
+            g = azimuth_gradient(src, u)
+            info = info + np.outer(g, g) / state.bearing_std**2
+        return np.linalg.inv(info)
+
+    at_estimate = past(state.source)
+    priors = []
+    for d_j in points:
+        lam, vec = np.linalg.eigh(past(state.current + d_j) - at_estimate)
+        prior = p.copy()
+        prior[2:, 2:] += vec @ np.diag(np.clip(lam, 0.0, None)) @ vec.T
+        priors.append(prior)
+    return points, weights, priors
+
+
+def expected_scores_reference(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
+    """:func:`expected_scores` rebuilt per candidate and hypothesis in batch form: the
+    information matrix of (u_K, s, u_{K+1}, ..., u_{K+H}) -- the hypothesis' prior inverted,
+    H odometry factors ``u_{K+k} - u_{K+k-1} ~ N(r e_alpha, Q(alpha))`` and H bearing
+    factors linearised at the hypothesised relative positions, each with its variance
+    sigma_m^2 + tr(H E H E) / 2 at the E of the information so far -- inverted whole (tests).
+    Needs motion noise with both bounds > 0."""
+    points, weights, priors = expectation_hypotheses_reference(state)
+    n = 4 + 2 * horizon
+
+    def pose(k):                      # columns of u_{K+k} in the batch state
+        return slice(0, 2) if k == 0 else slice(4 + 2 * (k - 1), 4 + 2 * k)
+
+    out: dict[str, list] = {name: [] for name in ("d", "cond", "e", "a")}
+    for alpha in np.asarray(headings, dtype=float):
+        e_a = np.array([math.cos(alpha), math.sin(alpha)])
+        q_inv = np.linalg.inv(state.motion.step_covariance(alpha, state.step))
+        total = {name: 0.0 for name in out}
+        for d_j, w_j, prior in zip(points, weights, priors):
+            info = np.zeros((n, n))
+            info[:4, :4] = np.linalg.inv(prior)
+            for k in range(1, horizon + 1):
+                a = np.zeros((2, n))
+                a[:, pose(k - 1)] = -np.eye(2)
+                a[:, pose(k)] = np.eye(2)
+                info += a.T @ q_inv @ a
+                d = d_j - k * state.step * e_a
+                g = azimuth_gradient(d, np.zeros(2))
+                h = np.zeros(n)
+                h[pose(k)] = -g
+                h[2:4] = g
+                # second-order term: E = cov(s - u_{K+k}) of the factors so far, H the Hessian
+                m = 4 + 2 * k                 # the variables so far (the later ones are unconstrained)
+                t = np.zeros((2, m))
+                t[:, 2:4] = np.eye(2)
+                t[:, pose(k)] = -np.eye(2)
+                rel = t @ np.linalg.inv(info[:m, :m]) @ t.T
+                rho2 = float(d @ d)
+                hess = np.array([[2 * d[0] * d[1], d[1] ** 2 - d[0] ** 2],
+                                 [d[1] ** 2 - d[0] ** 2, -2 * d[0] * d[1]]]) / rho2**2
+                var = state.bearing_std**2 + 0.5 * np.trace(hess @ rel @ hess @ rel)
+                info += np.outer(h, h) / var
+            for name, v in covariance_criteria(np.linalg.inv(info)[2:4, 2:4]).items():
+                total[name] += w_j * float(v)
+        for name, value in total.items():
+            out[name].append(value)
+    return {name: np.array(out[name]) for name in names}
+
+
 def plan_heading_reference(state: PlannerState, criterion="uncertainty-d", candidates: int = 360,
-                           refine: bool = False, guard: TrapGuard | None = None, horizon: int = 1) -> PlanResult:
+                           refine: bool = False, guard: TrapGuard | None = None, horizon: int = 1,
+                           expectation: bool = False) -> PlanResult:
     """Same as :func:`plan_heading` but scored by :func:`reference_scores` (slow, for tests)."""
+    ahead = expected_scores_reference if expectation else lookahead_scores_reference
     return plan_with_scorer(state, criterion, candidates, refine, guard,
-                 scorer_for(reference_scores, horizon, lookahead_scores_reference), horizon)
+                 scorer_for(reference_scores, horizon, ahead), horizon)

@@ -12,12 +12,22 @@ from robustloc.graphs.criteria import NAMES, Criterion, all_criteria, pseudo_lin
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import MotionNoise, azimuth, motion_step, wrap_angle
 from robustloc.graphs.planner import (
+    EXPECTATION_HYPOTHESES,
     PlannerState,
     candidate_headings,
     candidate_scores,
+    expectation_hypotheses,
+    expected_scores,
+    leg_scores,
     plan_heading,
+    sigma_points_2d,
 )
-from planner_reference import lookahead_scores_reference, plan_heading_reference, reference_scores
+from planner_reference import (
+    expected_scores_reference,
+    lookahead_scores_reference,
+    plan_heading_reference,
+    reference_scores,
+)
 from robustloc.sim.scenarios import load_scenario
 
 PAPER = load_scenario("paper-2016")
@@ -299,3 +309,100 @@ def test_lookahead_choice_is_best_of_the_horizon_objective_and_bad_horizon_refus
     assert lookahead_scores_reference(state, [one.heading], 40)["d"][0] >= ref[-1]
     with pytest.raises(InputError):
         plan_heading(state, "posterior-d", horizon=0)
+
+
+# --------------------------------------------------------------------------------------
+# expected family: the leg's criterion expected over the relative position, odometry carried
+# --------------------------------------------------------------------------------------
+
+def _expected_state(rng: np.random.Generator) -> PlannerState:
+    """Random geometry with an invertible joint and both motion-noise bounds > 0 (the batch
+    reference inverts them)."""
+    k = int(rng.integers(2, 60))
+    src = rng.uniform(-2, 2, 2)
+    t = rng.uniform(-np.pi, np.pi, k)
+    pos = src + rng.uniform(0.3, 3.0) * np.stack([np.cos(t), np.sin(t)], 1)
+    az = np.arctan2(src[1] - pos[:, 1], src[0] - pos[:, 0]) + rng.uniform(-0.1, 0.1, k)
+    a = rng.normal(size=(4, 4))
+    joint = a @ a.T * 10 ** rng.uniform(-4, -1) + np.eye(4) * 1e-4
+    motion = MotionNoise(float(rng.uniform(0.01, 0.1)), float(rng.uniform(0.01, 0.1)))
+    return PlannerState(pos, az, src + rng.normal(0, 0.05, 2), pos[-1], float(rng.uniform(0.01, 0.1)), motion,
+                        float(rng.uniform(0.02, 0.3)), 0.0, joint)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_expected_fast_matches_batch_reference(seed):
+    """Sequential Kalman prediction over candidates x sigma points (fast) == the batch
+    information matrix of the leg inverted whole per candidate and point (reference)."""
+    rng = np.random.default_rng(2000 + seed)
+    state = _expected_state(rng)
+    h = np.linspace(-np.pi, np.pi, 25)
+    horizon = int(rng.integers(1, 25))
+    fast, ref = expected_scores(state, h, horizon), expected_scores_reference(state, h, horizon)
+    for name in NAMES:
+        np.testing.assert_allclose(fast[name], ref[name], rtol=1e-7, atol=0, err_msg=name)
+    for crit in ("posterior-d", "posterior-a"):
+        p1 = plan_heading(state, crit, candidates=48, refine=False, guard=TrapGuard.off(), horizon=horizon,
+                          expectation=True)
+        p2 = plan_heading_reference(state, crit, candidates=48, refine=False, guard=TrapGuard.off(),
+                                    horizon=horizon, expectation=True)
+        if p1.heading != p2.heading:          # only for a tie within the reference's rounding
+            i, j = (int(np.flatnonzero(p1.headings == x)[0]) for x in (p1.heading, p2.heading))
+            assert abs(p2.scores[i] - p2.scores[j]) <= 1e-7 * abs(p2.scores[j])
+
+
+def test_expected_sigma_points_and_the_one_step_posterior():
+    """The sigma points have the Gaussian's mean and covariance; the leg recursion under one
+    hypothesis at the estimate with the joint as its prior, one step ahead, is the greedy
+    posterior family's one-step score (the same Kalman update) when s - u_K is known (E = 0,
+    so the second-order term vanishes), and takes less from the bearing when it is not."""
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(2, 2))
+    cov = a @ a.T
+    pts, w = sigma_points_2d([0.3, -0.2], cov)
+    assert pts.shape == (EXPECTATION_HYPOTHESES, 2) and w.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(w @ pts, [0.3, -0.2], atol=1e-15)
+    dev = pts - w @ pts
+    np.testing.assert_allclose((w[:, None] * dev).T @ dev, cov, rtol=1e-12)
+    h = candidate_headings(36)
+    for _ in range(10):
+        state = _expected_state(rng)
+        one = leg_scores(state, h, 1, [state.source - state.current], [1.0], [state.joint_cov])
+        assert np.all(one["a"] >= candidate_scores(state, "posterior", h)["a"] * (1 - 1e-12))
+        b = rng.normal(size=(2, 2))
+        c = b @ b.T * 1e-3
+        known = PlannerState(state.positions, state.azimuths, state.source, state.current, state.step,
+                             state.motion, state.bearing_std, 0.0, np.block([[c, c], [c, c]]))
+        one = leg_scores(known, h, 1, [known.source - known.current], [1.0], [known.joint_cov])
+        post = candidate_scores(known, "posterior", h)
+        for name in NAMES:
+            np.testing.assert_allclose(one[name], post[name], rtol=1e-9, err_msg=name)
+    with pytest.raises(InputError, match="joint_cov"):
+        expected_scores(PlannerState(state.positions, state.azimuths, state.source, state.current, 0.01), h, 5)
+
+
+def test_expected_hypotheses_reach_beyond_an_overconfident_estimate():
+    """Bearings from a short baseline, an estimate too close and a joint far too sure of it:
+    the hypotheses still reach several times farther along the line of sight, and start
+    from less knowledge there."""
+    src_true, u = np.array([0.0, 1.0]), np.stack([np.arange(8) * 0.01, np.zeros(8)], 1)
+    az = azimuth(src_true, u) + np.array([0.05, -0.1, 0.08, -0.02, 0.1, -0.09, 0.03, 0.0])
+    joint = np.diag([1e-8, 1e-8, 1e-4, 1e-4])                   # 1 cm: NEES ~ 10^4 at the truth
+    state = PlannerState(u, az, np.array([0.07, 0.2]), u[-1], 0.01, MotionNoise(), PAPER.bearing_std, 0.0, joint)
+    points, _, priors = expectation_hypotheses(state)
+    ranges = np.hypot(points[:, 0], points[:, 1])
+    assert ranges.max() > 3 * ranges[0]
+    far = int(np.argmax(ranges))
+    assert np.trace(priors[far][2:, 2:]) > 10 * np.trace(joint[2:, 2:])
+def test_expected_plan_is_fast_enough():
+    """One 360-candidate plan with refinement, horizon 20: best of 5 under 50 ms of CPU time
+    (process time, so that other processes on a loaded machine do not count)."""
+    import time
+
+    state = _expected_state(np.random.default_rng(9))
+    best = math.inf
+    for _ in range(5):
+        t0 = time.process_time()
+        plan_heading(state, "posterior-d", guard=TrapGuard.off(), horizon=20, expectation=True)
+        best = min(best, time.process_time() - t0)
+    assert best < 0.05, best

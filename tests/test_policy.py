@@ -96,6 +96,47 @@ def test_identification_is_never_guarded_and_the_guard_binds_the_others():
     assert next_heading(k, parse_rule("posterior-d", guard=False)).mode == "plan"
 
 
+def test_the_expected_family_is_never_guarded():
+    """expected-*: a horizon of LOOKAHEAD_HORIZON, posterior criteria, the joint needed; the
+    guard flag changes nothing (no warm-up at 2 bearings, no line-of-sight exclusion)."""
+    rule = parse_rule("expected-o1")
+    assert (rule.name, rule.horizon, rule.criterion.key, rule.needs_joint) == \
+        ("expected-d", LOOKAHEAD_HORIZON, "posterior-d", True)
+    k = _know(joint_cov=np.diag([1e-8, 1e-8, 0.04, 0.04]))
+    for name in ("expected-d", "expected-a"):
+        on, off = next_heading(k, parse_rule(name, guard=True)), next_heading(k, parse_rule(name, guard=False))
+        assert on == off and on.mode == "plan" and on.used == rule.criterion.key[:-1] + name[-1]
+    assert next_heading(_know(), "expected-a").mode == "fallback-identification"
+    # the service's plan budget counts the hypotheses: 5 x 20 bearings scored per candidate
+    from robustloc.service.config import PLAN_BUDGET
+    assert rule.scored_bearings == 5 * LOOKAHEAD_HORIZON
+    assert ServiceConfig(criterion="expected-d", candidates=PLAN_BUDGET // rule.scored_bearings).criterion == "expected-d"
+    with pytest.raises(ConfigError, match="budget"):
+        ServiceConfig(criterion="expected-d", candidates=PLAN_BUDGET // LOOKAHEAD_HORIZON)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("rule", "standoff_steps"), [("expected-d", 0.0), ("expected-a", 10.0)])
+def test_the_expected_rules_need_no_guard(rule, standoff_steps):
+    """paper-2016, graph estimator, 12 runs of 120 steps paired with identification-d (the
+    same noise in run i), the guard flag off: no run diverges (final error > 0.5 m), the
+    rule wins at least 10 of 12 (two-sided sign test p = 0.039), and expected-a never comes
+    within the guard's standoff floor (10 steps) of the source (expected-d does close in,
+    docs/policy.md). Seed 5: neither the development runs nor the measured ones."""
+    from robustloc.sim.compare_run import RunSpec, simulate_run
+
+    err = {}
+    for name in (rule, "identification-d"):
+        res = [simulate_run(RunSpec(PAPER, name, "graph", run, 5, 120, guard=False)) for run in range(12)]
+        err[name] = np.array([r.rows[-1][9] for r in res])
+        if name == rule:
+            closest = min(row[13] for r in res for row in r.rows)
+    assert np.all(np.isfinite(err[rule])) and np.all(err[rule] < 0.5), err[rule]
+    assert closest > standoff_steps * PAPER.step, closest
+    wins = int(np.sum(err[rule] < err["identification-d"]))
+    assert wins >= 10, (wins, err)
+
+
 def test_baselines():
     rng = np.random.default_rng(3)
     k = _know(step_index=5, reference_range=2.0)
