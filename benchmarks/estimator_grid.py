@@ -14,7 +14,8 @@ world-frame bearings. After the last step the batch maximum-likelihood optimum
 One JSON line per case:
 ``median_err`` / ``batch_median_err`` / ``ratio`` (graph over batch, last step);
 ``divergent`` (runs whose final error exceeds both 3x the batch's and the batch's + 5
-sigma, or that never entered / crashed); ``nees_min`` / ``nees_max`` (mean NEES over runs
+sigma, or with no estimate at all); ``not_entered`` (runs whose source never entered the
+graph: their estimate is the one reported before entry); ``nees_min`` / ``nees_max`` (mean NEES over runs
 at each step after entry: the extremes over steps with at least half of the runs entered);
 ``nees_last``; ``rmse_over_crlb`` (RMSE at the last step over sqrt(tr) of the mean bound:
 the graph's marginal linearised at the true poses and source, which carries the odometry
