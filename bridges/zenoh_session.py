@@ -17,6 +17,7 @@ import argparse
 import json
 import logging
 import os
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
@@ -28,6 +29,26 @@ logger = logging.getLogger(__name__)
 
 ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
 MODES = ("peer", "client", "router")
+
+
+_RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+")
+_JSON5_POSITION = re.compile(r"-->\s*(\d+):(\d+)")
+_JSON5_MESSAGE = re.compile(r"^\s*=\s*(.+)$", re.MULTILINE)
+_SERDE_MESSAGE = re.compile(r'(?:JSON error: )?Message \{ msg: "(.*)", location: Some\(Location \{ line: (\d+), '
+                            r"column: (\d+) \}\) \}", re.DOTALL)
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A Zenoh error as one line for a person: without the Rust source locations Zenoh
+    appends, a JSON5 parse error's caret diagram or a field error's Rust repr reduced to
+    its line, column and message."""
+    text = _RUST_LOCATION.sub("", str(exc))
+    position, message = _JSON5_POSITION.search(text), _JSON5_MESSAGE.search(text)
+    if position and message:
+        text = f"line {position[1]}, column {position[2]}: {message[1]}"
+    elif serde := _SERDE_MESSAGE.search(text):
+        text = f"line {serde[2]}, column {serde[3]}: {serde[1]}"
+    return " ".join(text.split()).replace(".]", "]").rstrip(".")
 
 
 def _check_endpoints(name: str, endpoints: Sequence[str]) -> tuple[str, ...]:
@@ -89,7 +110,8 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         try:
             return zenoh.Config.from_file(settings.config_file)
         except (zenoh.ZError, ValueError, OSError) as exc:
-            raise ConfigError(f"zenoh config file {settings.config_file!r} is invalid: {exc}") from exc
+            raise ConfigError(f"zenoh config file {settings.config_file!r} is invalid: "
+                              f"{zenoh_error_text(exc)}") from exc
     conf = zenoh.Config()
     try:
         conf.insert_json5("mode", json.dumps(settings.mode))
@@ -97,7 +119,7 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     except (zenoh.ZError, ValueError) as exc:
-        raise ConfigError(f"invalid zenoh settings {settings}: {exc}") from exc
+        raise ConfigError(f"invalid zenoh settings: {zenoh_error_text(exc)}") from exc
     return conf
 
 
@@ -111,7 +133,7 @@ def open_session(settings: ZenohSettings | None = None) -> zenoh.Session:
     try:
         session = zenoh.open(conf)
     except (zenoh.ZError, ValueError, OSError) as exc:
-        raise TransportError(f"cannot open zenoh session ({settings}): {exc}") from exc
+        raise TransportError(f"cannot open the zenoh session: {zenoh_error_text(exc)}") from exc
     logger.info("zenoh session %s open (mode=%s listen=%s connect=%s config=%s)",
                 session.zid(), settings.mode, list(settings.listen), list(settings.connect), settings.config_file)
     return session

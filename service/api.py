@@ -2,17 +2,19 @@
 
 Requests are JSON; replies are ``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``,
 and every refusal is a counted reason on diagnostics. A config change is validated,
-journaled, then applied; a mission command is a transition of the mission state machine.
+tried (one plan with it), journaled, then applied, or journaled as refused; a mission command is a transition of the mission state machine.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from typing import Any
 
 import numpy as np
 
 from robustloc.errors import ConfigError, RobustlocError
+from robustloc.service.config import PLAN_CPU_LIMIT
 from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.service.journal import JournalError
 from robustloc.service.vehicles import Control, Link, Mission
@@ -22,7 +24,10 @@ class ServiceApi:
     """Queryable handlers (mixed into ServiceCore)."""
 
     def change_config(self, changes: Any) -> dict[str, Any]:
-        """Validate and apply a run-time config change (journaled first); ConfigError if bad."""
+        """Validate, try and apply a run-time config change (journaled first); ConfigError
+        if bad. An invalid change is refused and counted like any bad input; a valid one the
+        planner cannot run (:meth:`_try_config`) is refused too, the config stays as it was,
+        and the refusal is journaled with its reason (never as applied)."""
         if not isinstance(changes, dict):
             self.reject("config", "payload must be a JSON object")
             raise ConfigError("config change must be a JSON object")
@@ -31,10 +36,35 @@ class ServiceApi:
         except ConfigError as exc:
             self.reject("config", str(exc))
             raise
+        try:
+            self._try_config(new)
+        except ConfigError as exc:
+            self.journal.append("config", {"refused": changes, "error": str(exc), "reason": "refused"})
+            self.counters["config.refused"] += 1
+            self.reject("config", str(exc))
+            raise
         self.journal.append("config", {"config": new.runtime_dict(), "reason": "request", "changes": changes})
         self.config = new
         self.counters["config.changes"] += 1
         return new.runtime_dict()
+
+    def _try_config(self, new: Any) -> None:
+        """Plan once with ``new`` for a vehicle that could be planned now (nothing is sent or
+        kept, the draws come from a generator of its own): ConfigError if the planner fails
+        (memory, numerics) or takes more than PLAN_CPU_LIMIT s of CPU, so the running config
+        stays. Without a vehicle to plan for there is nothing to try."""
+        vs = next((vs for vs in self.vehicles.values() if vs.registered and vs.telemetry), None)
+        if vs is None:
+            return
+        t0 = time.thread_time()
+        try:
+            self.plan(vs, config=new, rng=np.random.default_rng(0))
+        except (MemoryError, ArithmeticError, ValueError, RobustlocError) as exc:
+            raise ConfigError(f"cannot apply: the planner fails with it ({type(exc).__name__}: {exc})") from exc
+        cpu = time.thread_time() - t0
+        if cpu > PLAN_CPU_LIMIT:
+            raise ConfigError(f"cannot apply: one plan with it takes {1e3 * cpu:.0f} ms of CPU "
+                              f"(limit {1e3 * PLAN_CPU_LIMIT:.0f} ms)")
 
     def mission_command(self, command: str | None, vehicle: int | None = None) -> dict[str, Any]:
         """start, pause, resume, stop or status. ``{"command": "resume", "vehicle": N}`` also

@@ -31,6 +31,11 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-guard", action="store_const", const=False, dest="guard", help="turn the trap guard off")
 
 
+def add_allow_unknown(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--allow-unknown", action="store_true", dest="allow_unknown",
+                   help="warn about unknown sections and keys of --config instead of refusing them")
+
+
 def register(sub: Any) -> None:
     p = sub.add_parser("serve", help="run the estimation service (the daemon)")
     p.add_argument("--config", help="service TOML file (every key has a default; see README)")
@@ -40,6 +45,7 @@ def register(sub: Any) -> None:
     p.add_argument("--scenario", help="noise-model preset or TOML (default paper-2016)")
     p.add_argument("--lag", type=int, help="fixed-lag window of the graph, updates (default 5)")
     p.add_argument("--signing-key", dest="signing_key", help="MAVLink 2 key file (mode 0600)")
+    add_allow_unknown(p)
     add_common(p)
     add_zenoh_arguments(p)
     p.set_defaults(func=run_serve)
@@ -47,6 +53,7 @@ def register(sub: Any) -> None:
     r = sub.add_parser("replay", help="recompute the estimates of a journal offline and print them")
     r.add_argument("journal", help="journal file written by serve/demo")
     r.add_argument("--config", help="service TOML file the journal was written with (noise model)")
+    add_allow_unknown(r)
     r.add_argument("--every", type=int, default=10, help="print every N-th estimate (default 10)")
     r.add_argument("--json", action="store_true", help="print one JSON object per estimate")
     r.set_defaults(func=run_replay)
@@ -74,7 +81,7 @@ def run_serve(args: argparse.Namespace) -> int:
         over["zenoh_config"] = args.zenoh_config
     if args.zenoh_mode != "peer":
         over["zenoh_mode"] = args.zenoh_mode
-    config = load_config(args.config, over)
+    config = load_config(args.config, over, allow_unknown=args.allow_unknown)
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -87,8 +94,10 @@ def run_serve(args: argparse.Namespace) -> int:
             print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
                   f"criterion {config.criterion}, journal {config.journal}", flush=True)
             while not stop.wait(0.2):
+                if isinstance(svc.error, RobustlocError):   # a known fail-stop (the journal cannot write)
+                    raise RobustlocError(f"service stopped: {svc.error}")
                 if svc.error is not None:
-                    raise RobustlocError(f"worker died: {svc.error}")
+                    raise RobustlocError(f"worker died: {svc.error!r}")
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -99,7 +108,7 @@ def run_serve(args: argparse.Namespace) -> int:
 def run_replay(args: argparse.Namespace) -> int:
     if args.every < 1:
         raise ConfigError(f"--every must be a positive integer, got {args.every}")
-    config = load_config(args.config, {"journal": args.journal})
+    config = load_config(args.config, {"journal": args.journal}, allow_unknown=args.allow_unknown)
     with open_existing(args.journal) as journal:
         events = list(journal.events())
     # the graph the live run built (its estimator, lag, scenario), whatever the defaults now

@@ -11,9 +11,9 @@ Every key has a default; the README lists them all. A TOML file (read with
     [zenoh]
     listen = ["tcp/127.0.0.1:7447"]
 
-Unknown keys are warned about (and listed in :attr:`ServiceConfig.warnings`), wrong
-types and out-of-range values raise :class:`robustloc.errors.ConfigError` with one
-clear line. Three keys can change at run time through the ``service/config``
+Unknown sections and keys, wrong types and out-of-range values raise
+:class:`robustloc.errors.ConfigError` with one clear line (``allow_unknown``: unknown
+ones are warned about instead and listed in :attr:`ServiceConfig.warnings`). Three keys can change at run time through the ``service/config``
 queryable: ``criterion`` (a decision rule name of :mod:`robustloc.graphs.policy`, which
 fixes the horizon), ``candidates``, ``step`` (plus ``refine``, ``guard``, ``max_steps``,
 ``covariance_budget``), see :data:`RUNTIME_KEYS`.
@@ -40,6 +40,8 @@ ESTIMATORS = ("graph", "implicit")
 #: plan; at the bound a plan takes about 10 ms and 10-20 MB (``python benchmarks/planner.py``)
 MAX_CANDIDATES = 36_000
 PLAN_BUDGET = 144_000
+#: s of CPU one plan may take; a run-time config change whose trial plan takes longer is refused
+PLAN_CPU_LIMIT = 0.05
 #: the service's default MAVLink system id: distinct from the 255 of MAVProxy, QGroundControl
 #: and Mission Planner (a ground station alongside must stay distinguishable) and from the
 #: low ids vehicles take; an autopilot's SYSID_MYGCS names it when the service's heartbeat,
@@ -211,11 +213,14 @@ def _validate(c: ServiceConfig) -> None:
         raise ConfigError("journal path must not be empty")
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> ServiceConfig:
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None, *,
+                allow_unknown: bool = False) -> ServiceConfig:
     """Defaults, then the TOML file at ``path`` (if given), then ``overrides`` (CLI flags).
 
-    Missing or unreadable file, bad TOML, wrong types: ConfigError. Unknown keys: a
-    warning (logged and kept in ``warnings``).
+    Missing or unreadable file, bad TOML, wrong types, unknown sections or keys (a typo
+    would otherwise run with the default): ConfigError. With ``allow_unknown`` (a file
+    shared with a newer version) unknown ones are a warning instead (logged and kept in
+    ``warnings``).
     """
     data: dict[str, Any] = {}
     warnings: list[str] = []
@@ -254,6 +259,9 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     coerced = {}
     for k, v in data.items():
         coerced[k] = _coerce(k, v)
+    if warnings and not allow_unknown:
+        raise ConfigError(f"config file {path}: {'; '.join(w.removesuffix(' ignored') for w in warnings)} "
+                          "(--allow-unknown to ignore)")
     for w in warnings:
         log.warning("%s", w)
     return ServiceConfig(**coerced, warnings=tuple(warnings))

@@ -208,9 +208,12 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
 
     def _decide(self, vs: VehicleState) -> Plan:
         """Choose the vehicle's next target and take it as pending (in memory only)."""
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         heading, criterion, score = self.plan(vs)
         self.timings["plan_ms"] = 1e3 * (time.perf_counter() - t0)
+        # CPU time of this thread: what the plan costs, whatever else the machine runs
+        self.timings["plan_cpu_ms"] = cpu = 1e3 * (time.thread_time() - cpu0)
+        self.timings["plan_cpu_ms_max"] = max(self.timings.get("plan_cpu_ms_max", 0.0), cpu)
         cur = vs.telemetry[-1]
         r = self._step()
         target = (cur[1] + r * math.cos(heading), cur[2] + r * math.sin(heading))
@@ -234,11 +237,13 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.journal.append("plan", plan.to_dict(), vehicle=vs.vehicle)
         self._act(vs, plan, now)
 
-    def plan(self, vs: VehicleState) -> tuple[float, str, float]:
+    def plan(self, vs: VehicleState, config: ServiceConfig | None = None,
+             rng: np.random.Generator | None = None) -> tuple[float, str, float]:
         """Choose the next heading of ``vs`` with the decision rule (graphs.policy): (heading
-        rad, criterion used or the fallback's mode, score)."""
-        rule = parse_rule(self.config.criterion, guard=self.config.guard, candidates=self.config.candidates,
-                          refine=self.config.refine)
+        rad, criterion used or the fallback's mode, score). ``config`` (default: the running
+        one) and ``rng`` (default: the service's) for a trial plan."""
+        c = config or self.config
+        rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
         # other vehicles' pending moves: their targets, measured there as predicted
         pending = [o.target for o in self.vehicles.values()
                    if o is not vs and o.target is not None and o.phase in (Phase.MOVING, Phase.AWAITING_BEARING)]
@@ -246,7 +251,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         know = knowledge_from_estimator(self.est, self.snapshot, vs.vehicle, rule, step=self._step(),
                                         motion=sc.motion_noise, bearing_std=sc.bearing_std,
                                         model_sigma=sc.model_sigma, pending=pending)
-        dec = next_heading(know, rule, self._rule_rng)
+        dec = next_heading(know, rule, self._rule_rng if rng is None else rng)
         label = dec.used if dec.mode in ("plan", "warmup", "fallback-identification") else dec.mode
         return dec.heading, label or rule.name, dec.score
 

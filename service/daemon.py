@@ -35,11 +35,11 @@ import zenoh.ext
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import SigningConfig, load_key
-from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.bridges.zenoh_session import ZenohSettings, make_config, open_session
 from robustloc.errors import RobustlocError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
-from robustloc.service.journal import Journal, JournalError
+from robustloc.service.journal import Journal, JournalError, check_journal_path, check_single_writer
 
 log = logging.getLogger(__name__)
 
@@ -98,9 +98,16 @@ class Service:
     def __init__(self, config: ServiceConfig, session: zenoh.Session | None = None) -> None:
         self.config = config
         self._own_session = session is None
+        # everything that can refuse the start is checked before anything is written: the key
+        # file (mode, size), the scenario, the Zenoh settings, the journal's path and its lock
         if config.signing_key:
-            load_key(config.signing_key)  # refuse a bad key file (mode, size) before the journal is written
-        self.journal = Journal(config.journal, exclusive=True)   # one writer: a second service fails here
+            load_key(config.signing_key)
+        config.mission()
+        if session is None:
+            make_config(zenoh_settings(config))
+        check_journal_path(config.journal)
+        check_single_writer(config.journal)   # one writer: a second service fails here
+        self.journal: Journal | None = None   # made by start(), once the session is open
         self.session = session
         self.links: dict[int, MavlinkLink] = {}
         self.publishers: dict[str, Any] = {}
@@ -126,6 +133,7 @@ class Service:
         try:
             if self.session is None:
                 self.session = open_session(zenoh_settings(self.config))
+            self.journal = Journal(self.config.journal, exclusive=True)
             p = self.config.prefix
             signing = None
             if self.config.signing_key:
@@ -295,6 +303,9 @@ class Service:
                     self._refresh_snapshots()
             core.shutdown()   # stopping: leave no vehicle driving with nobody watching
             self._refresh_snapshots()
+        except JournalError as exc:   # fail-stop on a known cause (disk full, I/O error): one line
+            self.error = exc
+            log.error("service stopped: the journal cannot write (%s); nothing more is accepted", exc)
         except BaseException as exc:  # noqa: BLE001 - reported, then the heartbeat stops
             self.error = exc
             log.exception("service worker died: %s", exc)

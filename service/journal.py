@@ -45,7 +45,7 @@ from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHEMA, frame, write_all
 
 __all__ = ["KINDS", "SCHEMA", "INSERT", "ONE_STATEMENT", "Journal", "JournalError", "JournalEvent", "Durable",
-           "open_existing"]
+           "check_journal_path", "check_single_writer", "open_existing"]
 
 KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission", "control")
 WRITER = Path(__file__).with_name("journal_writer.py")
@@ -122,11 +122,7 @@ class Journal:
     """
 
     def __init__(self, path: str | Path, *, steer: bool = True, exclusive: bool = False) -> None:
-        self.path = Path(path)
-        if self.path.is_dir():
-            raise ConfigError(f"journal path {self.path} is a directory")
-        if not self.path.parent.exists():
-            raise ConfigError(f"journal directory {self.path.parent} does not exist")
+        self.path = check_journal_path(path)
         self._lock_fd: int | None = None
         if exclusive:
             self._lock_fd = _lock_single_writer(self.path)
@@ -371,6 +367,40 @@ class Journal:
         self.close()
 
 
+def check_journal_path(path: str | Path) -> Path:
+    """``path`` as a Path if a journal can be made there (ConfigError otherwise); creates nothing."""
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"journal path {p} is a directory")
+    if not p.parent.exists():
+        raise ConfigError(f"journal directory {p.parent} does not exist")
+    return p
+
+
+def check_single_writer(path: str | Path) -> None:
+    """Raise JournalError if another process holds the single-writer lock of the journal
+    at ``path`` (see :func:`_lock_single_writer`); creates and writes nothing, so a
+    service can refuse to start before it touches the disk."""
+    lock = Path(str(path) + ".lock")
+    try:
+        fd = os.open(lock, os.O_RDONLY | os.O_CLOEXEC)
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise ConfigError(f"cannot open the journal's lock file {lock}: {exc.strerror}") from exc
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise JournalError(_in_use(path, fd)) from None
+    finally:
+        os.close(fd)   # closing drops a lock this probe took
+
+
+def _in_use(path: str | Path, fd: int) -> str:
+    holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+    return f"journal {path} is in use by another service (pid {holder}): one writer at a time"
+
+
 def _lock_single_writer(path: Path) -> int:
     """Take the journal's single-writer lock: ``flock`` on the sidecar ``<journal>.lock``,
     held for the life of this process (the kernel drops it when the process dies, SIGKILL
@@ -384,10 +414,9 @@ def _lock_single_writer(path: Path) -> int:
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+        why = _in_use(path, fd)
         os.close(fd)
-        raise JournalError(f"journal {path} is in use by another service (pid {holder}): one writer at a time") \
-            from None
+        raise JournalError(why) from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     return fd

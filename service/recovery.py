@@ -97,6 +97,8 @@ class Recovery:
         for ev in events:
             p = ev.payload
             if ev.kind == "config":
+                if "config" not in p:   # a change refused when it was asked for: never applied
+                    continue
                 try:   # keys of another version (not runtime settings now) are left out
                     known = {k: v for k, v in p["config"].items() if k in RUNTIME_KEYS}
                     self.config = self.config.with_changes(known, runtime_only=True)

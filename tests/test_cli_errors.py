@@ -1,10 +1,26 @@
-"""Bad command lines: one line on stderr, exit 1, nothing written."""
+"""Bad command lines: one line on stderr, exit 1, nothing written.
+
+Every case runs ``robustloc.cli.main`` in-process against a folder holding the files the
+cases refer to (``{tmp}``); after it the folder holds exactly what it held before: no
+journal, no lock file, no out folder. No case may print a Python traceback, a Rust source
+path or a settings object's repr.
+"""
 
 from __future__ import annotations
 
-import pytest
+import logging
+import socket
+import threading
 
+import pytest
+import zenoh
+
+from conftest import free_port, query_json, wait_until, zenoh_config
 from robustloc.cli import main
+from robustloc.service import journal as journal_module
+
+BAD_JSON5 = '{ mode: "peer", listen: { endpoints: [\n'
+UNKNOWN_JSON5 = '{ mode: "peer", bogus: 3 }\n'
 
 
 @pytest.mark.parametrize("argv, says", [
@@ -12,19 +28,86 @@ from robustloc.cli import main
     (["sim", "--duration", "-2", "--no-zenoh", "--udp", "udpout:127.0.0.1:9"], "--duration"),
     (["sim", "--vehicle", "255"], "ground station"),
     (["sim", "--no-zenoh"], "--udp"),
+    (["sim", "--no-zenoh", "--udp", "udpout:127.0.0.1:9", "--signing-key", "{tmp}/loose.key"], "mode 0644"),
     (["replay", "--every", "0", "nowhere.db"], "--every"),
     (["replay", "--every", "-3", "nowhere.db"], "--every"),
+    (["replay", "{tmp}/nowhere.db"], "not found"),
     (["demo", "--steps", "-5", "--out", "{tmp}/out"], "--steps"),
     (["demo", "--max-steps", "0", "--out", "{tmp}/out"], "--steps"),
     (["demo", "--out", "{tmp}/afile/x"], "in the way"),
     (["demo", "--criterion", "greedy-d", "--out", "{tmp}/out"], "unknown rule"),
     (["serve", "--criterion", "lookahead-d", "--candidates", "100000", "--journal", "{tmp}/j.db"], "budget"),
+    (["serve", "--scenario", "nope", "--journal", "{tmp}/j.db"], "unknown scenario"),
+    (["serve", "--zenoh-listen", "foo/bar", "--journal", "{tmp}/j.db"], "foo"),
+    (["serve", "--zenoh-listen", "{port_in_use}", "--journal", "{tmp}/j.db"], "in use"),
+    (["serve", "--zenoh-config", "{tmp}/missing.json5", "--journal", "{tmp}/j.db"], "does not exist"),
+    (["serve", "--zenoh-config", "{tmp}/bad.json5", "--journal", "{tmp}/j.db"], "line 2, column 1"),
+    (["serve", "--zenoh-config", "{tmp}/unknown.json5", "--journal", "{tmp}/j.db"], "unknown field `bogus`"),
+    (["serve", "--config", "{tmp}/typo.toml", "--journal", "{tmp}/j.db"], "candiates"),
+    (["serve", "--journal", "{tmp}/held.db", "--zenoh-listen", "tcp/127.0.0.1:{free_port}"], "in use by another"),
     (["compare", "--strategies", "bogus", "--out", "{tmp}/out"], "unknown rule"),
 ])
 def test_bad_command_lines_are_one_line_errors_and_write_nothing(tmp_path, capsys, argv, says):
     (tmp_path / "afile").write_text("")
+    (tmp_path / "bad.json5").write_text(BAD_JSON5)
+    (tmp_path / "unknown.json5").write_text(UNKNOWN_JSON5)
+    (tmp_path / "typo.toml").write_text("[service]\ncandiates = 90\n")
+    (tmp_path / "loose.key").write_bytes(bytes(32))
+    (tmp_path / "loose.key").chmod(0o644)
+    held = journal_module._lock_single_writer(tmp_path / "held.db")   # another service's lock
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    fill = {"{tmp}": str(tmp_path), "{port_in_use}": f"tcp/127.0.0.1:{taken.getsockname()[1]}",
+            "{free_port}": str(free_port())}
     before = sorted(p.name for p in tmp_path.iterdir())
-    code = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    try:
+        args = []
+        for a in argv:
+            for k, v in fill.items():
+                a = a.replace(k, v)
+            args.append(a)
+        code = main(args)
+    finally:
+        taken.close()
+        journal_module.os.close(held)
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and says in err[0], err
+    assert ".rs:" not in err[0] and "Settings(" not in err[0] and "Traceback" not in err[0], err
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_a_full_disk_stops_serve_with_one_line_and_no_traceback(tmp_path, capsys, caplog, monkeypatch):
+    """The journal's writer hits a really full disk (SQLite's ``max_page_count`` at the
+    file's size) on the first request that needs a page: the worker stops (fail-stop),
+    ``serve`` exits 1 with one line, and nothing is logged with a traceback."""
+    real_init = journal_module.Journal.__init__
+
+    def full_after_open(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        self._query(f"PRAGMA max_page_count={self._query('PRAGMA page_count')[0][0]}")
+
+    monkeypatch.setattr(journal_module.Journal, "__init__", full_after_open)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    replies: list[dict] = []
+
+    def changes() -> None:
+        # valid config changes, each journaled, until the page left in the file is full
+        with zenoh.open(zenoh_config(connect=(endpoint,))) as s:
+            if wait_until(lambda: list(s.info.peers_zid()), 20):
+                replies.append(query_json(s, "robustloc/service/state"))
+                for i in range(500):
+                    if not list(s.get("robustloc/service/config", payload=f'{{"candidates": {100 + i}}}'.encode(),
+                                      timeout=2)):
+                        return
+
+    helper = threading.Thread(target=changes, daemon=True)
+    helper.start()
+    with caplog.at_level(logging.INFO):
+        code = main(["serve", "--journal", str(tmp_path / "j.db"), "--zenoh-listen", endpoint, "--vehicle", "1"])
+    helper.join(10)
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if line]
+    assert replies, "the service never answered"
+    assert code == 1 and len(err) == 1 and "disk is full" in err[0], err
+    assert not [r for r in caplog.records if r.exc_info], "a traceback was logged"
+    assert any("journal cannot write" in r.getMessage() for r in caplog.records)

@@ -1,6 +1,6 @@
 """Config files given to ``robustloc serve`` (issue 8, Bad input): wrong types, missing
 file, bad TOML, unusable journal path -> one clear line on stderr, exit 1, nothing written;
-unknown keys -> a warning and the service runs."""
+unknown sections and keys -> the same, and with ``--allow-unknown`` a warning and the service runs."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ def serve(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.parametrize("case", ["missing", "wrong-type", "bad-toml", "journal-is-dir", "journal-dir-missing",
-                                  "wrong-list", "bad-criterion"])
+                                  "wrong-list", "bad-criterion", "unknown-key", "unknown-section", "unknown-zenoh-key"])
 def test_bad_config_file_one_line_exit_1_nothing_written(tmp_path, case):
     cfg = tmp_path / "service.toml"
     journal = tmp_path / "j.db"
@@ -33,6 +33,9 @@ def test_bad_config_file_one_line_exit_1_nothing_written(tmp_path, case):
         "journal-dir-missing": f'[service]\njournal = "{tmp_path / "no" / "dir" / "j.db"}"\n',
         "wrong-list": f'[service]\njournal = "{journal}"\nvehicles = 3\n',
         "bad-criterion": f'[service]\njournal = "{journal}"\ncriterion = "best"\n',
+        "unknown-key": f'[service]\njournal = "{journal}"\ncandiates = 90\n',
+        "unknown-section": f'[service]\njournal = "{journal}"\n[servce]\ncandidates = 90\n',
+        "unknown-zenoh-key": f'[service]\njournal = "{journal}"\n[zenoh]\nlisten_on = ["tcp/127.0.0.1:7447"]\n',
     }.get(case)
     if body is not None:
         cfg.write_text(body)
@@ -46,11 +49,12 @@ def test_bad_config_file_one_line_exit_1_nothing_written(tmp_path, case):
     assert not (tmp_path / "no").exists()
 
 
-def test_unknown_keys_warn_and_the_service_runs(tmp_path):
+def test_allow_unknown_warns_and_the_service_runs(tmp_path):
     cfg = tmp_path / "service.toml"
     cfg.write_text(f'[service]\njournal = "{tmp_path / "j.db"}"\nfrobnicate = 1\n[zenoh]\nturbo = true\n'
                    f'[extra]\nx = 1\n')
-    proc = subprocess.Popen([sys.executable, "-m", "robustloc.cli", "serve", "--config", str(cfg), "--zenoh-listen",
+    proc = subprocess.Popen([sys.executable, "-m", "robustloc.cli", "serve", "--allow-unknown", "--config", str(cfg),
+                             "--zenoh-listen",
                              f"tcp/127.0.0.1:{free_port()}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=ENV)
     try:

@@ -178,7 +178,9 @@ def test_runtime_criterion_switch_and_bad_config_rejected(tmp_path):
     assert state["counters"]["rejected.config"] == 2
     with Journal(tmp_path / "journal.db") as j:
         changes = [e.payload for e in j.events(("config",)) if e.payload.get("reason") == "request"]
+        refused = [e.payload for e in j.events(("config",)) if e.payload.get("reason") == "refused"]
     assert len(changes) == 1 and changes[0]["changes"] == {"criterion": "uncertainty-d"}
+    assert refused == []   # invalid requests are counted, not journaled (only a valid one the planner cannot run)
 
 
 def test_mission_pause_resume_and_bearing_rejections(tmp_path):
@@ -240,7 +242,9 @@ def test_config_file_errors_are_one_clear_line(tmp_path):
     with pytest.raises(ConfigError, match="candidates must be an integer"):
         load_config(f)
     f.write_text('[service]\ncandidates = 90\nfrobnicate = 1\n[zenoh]\nlisten = ["tcp/127.0.0.1:7447"]\n')
-    c = load_config(f)
+    with pytest.raises(ConfigError, match=r"unknown key \[service\]\.frobnicate.*--allow-unknown"):
+        load_config(f)
+    c = load_config(f, allow_unknown=True)
     assert c.candidates == 90 and c.zenoh_listen == ("tcp/127.0.0.1:7447",)
     assert any("frobnicate" in w for w in c.warnings)
     f.write_text("not toml [")
