@@ -57,7 +57,10 @@ class MavlinkLink:
     system id of the vehicle (key ``<prefix>/<vehicle>/...``). side: "vehicle" or "gcs".
     source_system / source_component: ids put in frames this link sends.
     dialect: pymavlink v20 dialect name. signing: optional :class:`SigningConfig`.
-    queue_size: bound of the inbound and recv queues (oldest recv entry dropped when full).
+    queue_size: bound of the inbound and recv queues. recv_queue: keep good messages for
+    :meth:`recv` (off for a link read only through callbacks, which then queues nothing).
+    Counters of loss: ``dropped`` (the inbound queue was full: a sample never decoded) and
+    ``overflow`` (the recv queue was full: its oldest message, never read, was discarded).
     inline: decode on the Zenoh thread and call the callbacks there, skipping the link's
     worker (one thread handoff less per frame); only for callbacks that just hand off,
     like the service's enqueue.
@@ -78,6 +81,7 @@ class MavlinkLink:
         dialect: str = "ardupilotmega",
         signing: SigningConfig | None = None,
         queue_size: int = 1000,
+        recv_queue: bool = True,
         inline: bool = False,
     ) -> None:
         if side not in SIDES:
@@ -101,7 +105,7 @@ class MavlinkLink:
         self._stats_lock = threading.Lock()
         self._callbacks: list[MessageCallback] = []
         self._inbox: queue.Queue[bytes | None] = queue.Queue(maxsize=queue_size)
-        self._messages: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self._messages: queue.Queue[Any] | None = queue.Queue(maxsize=queue_size) if recv_queue else None
         self._closed = threading.Event()
         self._matched = threading.Event()
         self._inline = bool(inline)
@@ -178,6 +182,8 @@ class MavlinkLink:
 
     def recv(self, timeout: float | None = None) -> Any | None:
         """Next good message, or None after ``timeout`` s (None = wait forever) or on close."""
+        if self._messages is None:
+            raise InputError(f"{self!r} keeps no messages for recv() (made with recv_queue=False)")
         if self._closed.is_set() and self._messages.empty():
             return None
         try:
@@ -316,6 +322,8 @@ class MavlinkLink:
             except Exception:  # a user callback must not kill the link
                 self._count("callback_errors")
                 logger.exception("MAVLink callback %r failed on %s", fn, msg.get_type())
+        if self._messages is None:
+            return
         while True:
             try:
                 self._messages.put_nowait(msg)

@@ -140,7 +140,8 @@ class Service:
                 signing = SigningConfig(key_file=self.config.signing_key)
             for v in self.config.vehicles:
                 link = MavlinkLink(self.session, v, side="gcs", prefix=p, source_system=self.config.system_id,
-                                   source_component=self.config.component_id, signing=signing, inline=True)
+                                   source_component=self.config.component_id, signing=signing, inline=True,
+                                   recv_queue=False)
                 link.add_callback(lambda msg, v=v: self._enqueue(("mavlink", v, msg)))
                 self.links[v] = link
             for topic, key in (("estimate", keys.estimate(p)), ("plan", keys.plan(p)),

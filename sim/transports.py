@@ -113,7 +113,7 @@ class ZenohTransport:
     def __init__(self, session: Any, vehicle: int, deliver: Inbox, *, prefix: str = "robustloc",
                  signing: Any = None) -> None:
         self.link = MavlinkLink(session, vehicle, side="vehicle", prefix=prefix, source_system=vehicle,
-                                source_component=M.MAV_COMP_ID_AUTOPILOT1, signing=signing)
+                                source_component=M.MAV_COMP_ID_AUTOPILOT1, signing=signing, recv_queue=False)
         self.link.add_callback(deliver)
 
     def __repr__(self) -> str:

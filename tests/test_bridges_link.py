@@ -142,3 +142,45 @@ def test_new_mavlink_builds_mavlink2():
     mav = new_mavlink(42, 7)
     frame = mav.heartbeat_encode(10, 3, 0, 0, 0).pack(mav)
     assert frame[0] == 0xFD and frame[5] == 42 and frame[6] == 7
+
+
+def test_overflow_and_dropped_count_only_messages_really_lost(zenoh_pair):
+    """``overflow``: messages discarded unread from a full recv queue; ``dropped``: samples
+    the inbound queue had no room for. A link read through callbacks alone keeps no recv
+    queue, so however much it receives, it loses nothing and counts nothing."""
+    vehicle = MavlinkLink(zenoh_pair.a, 1, side="vehicle", source_system=1, source_component=1)
+    reader = MavlinkLink(zenoh_pair.b, 1, side="gcs", source_system=255, source_component=190, queue_size=5,
+                         inline=True)
+    seen: list[int] = []
+    listener = MavlinkLink(zenoh_pair.b, 1, side="gcs", source_system=255, source_component=191, queue_size=5,
+                           inline=True, recv_queue=False)
+    listener.add_callback(lambda msg: seen.append(msg.get_seq()))
+    release = threading.Event()
+    slow = MavlinkLink(zenoh_pair.b, 1, side="gcs", source_system=255, source_component=192, queue_size=3,
+                       recv_queue=False)
+    slow.add_callback(lambda msg: release.wait(10))
+    links = (vehicle, reader, listener, slow)
+    try:
+        assert vehicle.wait_for_peer(5.0) and reader.wait_for_peer(5.0)
+        assert wait_until(lambda: vehicle._publisher.matching_status.matching, 5.0)
+        for _ in range(12):
+            vehicle.send(heartbeat(vehicle))
+        # the reader read nothing: the 7 oldest of 12 are lost, the 5 newest wait
+        assert wait_until(lambda: reader.stats["received"] == 12, 5.0), reader.stats
+        assert reader.stats["overflow"] == 7 and reader.stats["dropped"] == 0
+        assert [reader.recv(timeout=1.0).get_seq() for _ in range(5)] == [7, 8, 9, 10, 11]
+        assert reader.recv(timeout=0.05) is None
+        # callbacks only: all 12 delivered, nothing queued, nothing counted as lost
+        assert wait_until(lambda: len(seen) == 12, 5.0) and seen == list(range(12))
+        assert listener.stats["overflow"] == 0 and listener.stats["dropped"] == 0
+        with pytest.raises(InputError, match="recv_queue"):
+            listener.recv(timeout=0.01)
+        # a callback stuck on the first message: the inbound queue takes 3 more, the rest is dropped
+        assert wait_until(lambda: slow.stats["dropped"] >= 8, 5.0), slow.stats
+        release.set()
+        assert wait_until(lambda: slow.stats["received"] + slow.stats["dropped"] == 12, 5.0), slow.stats
+        assert slow.stats["dropped"] >= 8 and slow.stats["overflow"] == 0
+    finally:
+        release.set()
+        for link in links:
+            link.close()
