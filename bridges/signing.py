@@ -8,6 +8,11 @@ The file holds either the 32 raw bytes or 64 hex digits. The signing timestamp
 the link uses ``max(clock, saved)`` so it never reuses a timestamp after a restart or a
 clock jump backwards.
 
+The same key file conventions serve the optional HMAC on bearing messages
+(:class:`PayloadKeys`), for deployments without Zenoh access control: the publisher puts
+``hmac-sha256:<64 hex digits>`` of the payload bytes in the Zenoh sample's attachment, and
+the service refuses a bearing whose attachment is missing or wrong.
+
 The key never appears in logs, reprs or exception messages; only its path does.
 """
 
@@ -15,6 +20,7 @@ from __future__ import annotations
 
 import binascii
 import hashlib
+import hmac
 import logging
 import os
 import secrets
@@ -114,6 +120,48 @@ def load_key(path: str) -> bytes:
         f"signing key file {path!r} must hold {KEY_LENGTH} raw bytes or {2 * KEY_LENGTH} hex digits "
         f"(found {len(data)} bytes)"
     )
+
+
+PAYLOAD_MAC_PREFIX = b"hmac-sha256:"
+VEHICLE_FIELD = "{vehicle}"
+
+
+def payload_mac(key: bytes, payload: bytes) -> bytes:
+    """The attachment that authenticates ``payload``: ``hmac-sha256:`` + 64 hex digits."""
+    return PAYLOAD_MAC_PREFIX + hmac.new(key, payload, hashlib.sha256).hexdigest().encode()
+
+
+class PayloadKeys:
+    """Per-vehicle keys for payload MACs (key files as for MAVLink signing: 32 bytes, 0600).
+
+    ``template``: a key file path; ``{vehicle}`` in it is replaced by the vehicle id (one
+    key per vehicle, e.g. ``/etc/robustloc/bearing-{vehicle}.key``), else every vehicle
+    shares the one key. Every key of ``vehicles`` is loaded (and checked) at once.
+    """
+
+    def __init__(self, template: str, vehicles: Iterable[int]) -> None:
+        self.template = os.fspath(template)
+        self._keys = {int(v): _Secret(load_key(self.path(v))) for v in vehicles}
+
+    def path(self, vehicle: int) -> str:
+        return self.template.replace(VEHICLE_FIELD, str(int(vehicle)))
+
+    def sign(self, vehicle: int, payload: bytes) -> bytes:
+        """The attachment to publish with ``payload`` of ``vehicle``."""
+        return payload_mac(self._keys[vehicle], payload)
+
+    def check(self, vehicle: int, payload: bytes, attachment: bytes | None) -> str | None:
+        """None if ``attachment`` authenticates ``payload`` as ``vehicle``'s, else the
+        counter name of why not: ``unsigned`` (no MAC) or ``bad_signature``."""
+        key = self._keys.get(vehicle)
+        if key is None:
+            return "bad_signature"
+        if not attachment or not attachment.startswith(PAYLOAD_MAC_PREFIX):
+            return "unsigned"
+        return None if hmac.compare_digest(attachment, payload_mac(key, payload)) else "bad_signature"
+
+    def __repr__(self) -> str:
+        return f"PayloadKeys(template={self.template!r}, vehicles={sorted(self._keys)})"
 
 
 def key_from_passphrase(passphrase: str) -> bytes:

@@ -45,6 +45,9 @@ def register(sub: Any) -> None:
     p.add_argument("--scenario", help="noise-model preset or TOML (default paper-2016)")
     p.add_argument("--lag", type=int, help="fixed-lag window of the graph, updates (default 5)")
     p.add_argument("--signing-key", dest="signing_key", help="MAVLink 2 key file (mode 0600)")
+    p.add_argument("--bearing-key", dest="bearing_key", metavar="FILE",
+                   help="refuse bearings without an HMAC by this key file (as --signing-key; "
+                        "{vehicle} in the path: one key per vehicle)")
     add_allow_unknown(p)
     add_common(p)
     add_zenoh_arguments(p)
@@ -71,7 +74,7 @@ def _overrides(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, An
 
 def run_serve(args: argparse.Namespace) -> int:
 
-    over = _overrides(args, ("journal", "vehicles", "prefix", "scenario", "signing_key", "criterion",
+    over = _overrides(args, ("journal", "vehicles", "prefix", "scenario", "signing_key", "bearing_key", "criterion",
                              "candidates", "estimator", "max_steps", "guard", "lag"))
     if args.zenoh_listen:
         over["zenoh_listen"] = tuple(args.zenoh_listen)

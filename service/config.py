@@ -86,6 +86,7 @@ class ServiceConfig:
     on_complete: str = "hold"               # at the mission's end (and on shutdown): hold | disarm | rtl | none
     auto_resume_after_own_failsafe: bool = False   # re-take a vehicle that failsafed while its link was lost
     signing_key: str = ""                   # path to a 32-byte MAVLink 2 key file (0600); "" = off
+    bearing_key: str = ""                   # HMAC key file(s) of bearings, as signing_key; {vehicle} -> id; "" = off
     zenoh_mode: str = "peer"
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()

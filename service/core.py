@@ -27,6 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from robustloc.bridges.messages import Diagnostics, Estimate, Plan
+from robustloc.bridges.signing import PayloadKeys
 from robustloc.errors import InputError, RobustlocError
 from robustloc.graphs.estimator import make_estimator
 from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
@@ -75,6 +76,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self._staged: list[tuple[str, int | None, dict]] = []
         self._received: float | None = None   # perf_counter of the first input of the coming step
         self.counter_sources: list = []   # callables -> {name: count}, merged into diagnostics
+        self.bearing_keys = PayloadKeys(config.bearing_key, config.vehicles) if config.bearing_key else None
         self._restore()
         if self.mission == Mission.IDLE and config.autostart:
             self._set_mission(Mission.RUNNING, "autostart")

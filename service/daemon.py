@@ -34,7 +34,7 @@ import zenoh.ext
 
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
-from robustloc.bridges.signing import SigningConfig, load_key
+from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.zenoh_session import ZenohSettings, make_config, open_session
 from robustloc.errors import RobustlocError
 from robustloc.service.config import ServiceConfig
@@ -99,9 +99,11 @@ class Service:
         self.config = config
         self._own_session = session is None
         # everything that can refuse the start is checked before anything is written: the key
-        # file (mode, size), the scenario, the Zenoh settings, the journal's path and its lock
+        # files (mode, size), the scenario, the Zenoh settings, the journal's path and its lock
         if config.signing_key:
             load_key(config.signing_key)
+        if config.bearing_key:
+            PayloadKeys(config.bearing_key, config.vehicles)
         config.mission()
         if session is None:
             make_config(zenoh_settings(config))
@@ -262,7 +264,8 @@ class Service:
             vehicle = int(parts[-2])
         except (ValueError, IndexError):
             vehicle = -1
-        self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter()))
+        attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+        self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter(), attachment))
 
     def _on_query(self, name: str, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -317,7 +320,7 @@ class Service:
         kind = item[0]
         try:
             if kind == "bearing":
-                core.handle_bearing_payload(item[1], item[2], now, received=item[3])
+                core.handle_bearing_payload(item[1], item[2], now, received=item[3], attachment=item[4])
             elif kind == "mavlink":
                 core.handle_mavlink(item[1], item[2], now)
             elif kind == "query":

@@ -36,15 +36,24 @@ class BearingIntake:
     :meth:`ServiceCore.reject` and the staged list :meth:`ServiceCore.flush` commits)."""
 
     def handle_bearing_payload(self, key_vehicle: int | None, payload: bytes, now: float,
-                               received: float | None = None) -> None:
-        """A sample on ``<prefix>/<vehicle>/bearing``: decode, check, hold or process.
-        ``received``: ``time.perf_counter()`` when the transport delivered it (for the
-        ``ingest_ms`` / ``service_ms`` timings of the step it starts)."""
+                               received: float | None = None, attachment: bytes | None = None) -> None:
+        """A sample on ``<prefix>/<vehicle>/bearing``: authenticate, decode, check, hold or
+        process. ``received``: ``time.perf_counter()`` when the transport delivered it (for
+        the ``ingest_ms`` / ``service_ms`` timings of the step it starts). ``attachment``:
+        the sample's, which holds the payload's MAC when ``bearing_key`` is set; then a
+        bearing without a valid MAC of its key's vehicle is refused before it is parsed."""
         if received is not None and self._received is None:
             self._received = received
         if len(payload) > MAX_PAYLOAD:
             self.reject("bearing", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
             return
+        if self.bearing_keys is not None:
+            why = self.bearing_keys.check(key_vehicle, payload, attachment)
+            if why is not None:
+                self.counters[f"bearing.{why}"] += 1
+                self.reject("bearing", f"{'no' if why == 'unsigned' else 'a wrong'} HMAC on a bearing on vehicle "
+                                       f"{key_vehicle}'s key: refused")
+                return
         try:
             b = Bearing.from_bytes(payload)
         except MessageError as exc:

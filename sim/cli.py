@@ -55,6 +55,9 @@ def register(subparsers: Any) -> None:
                         "frames (Zenoh and --udp)")
     p.add_argument("--allow-unsigned", action="append", default=[], metavar="MSG",
                    help="message accepted unsigned when signing, e.g. HEARTBEAT (repeatable)")
+    p.add_argument("--bearing-key", default="", metavar="FILE",
+                   help="HMAC key file of the bearings (as --signing-key; {vehicle} -> the vehicle id), "
+                        "for a service started with the same --bearing-key")
     p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
     add_zenoh_arguments(p)
     p.set_defaults(func=run)
@@ -72,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--vehicle must be a MAVLink system id in 1..254 (255 is a ground station's), "
                           f"got {args.vehicle}")
     config = SitlConfig(vehicle=args.vehicle, seed=args.seed, lockstep=args.lockstep, tick_us=LOCKSTEP_TICK_US,
-                        udp=tuple(args.udp), prefix=args.prefix, camera=args.camera, params=tuple(args.param))
+                        udp=tuple(args.udp), prefix=args.prefix, camera=args.camera, params=tuple(args.param),
+                        bearing_key=args.bearing_key)
     stop = threading.Event()
     with contextlib.ExitStack() as stack:
         session = None

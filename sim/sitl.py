@@ -28,6 +28,7 @@ import zenoh
 import zenoh.ext
 
 from robustloc.bridges import keys
+from robustloc.bridges.signing import PayloadKeys
 from robustloc.errors import ConfigError, InputError, TransportError
 from robustloc.sim.protocol import Rover, RoverState
 from robustloc.sim.scenarios import Scenario
@@ -52,6 +53,7 @@ class SitlConfig:
     prefix: str = "robustloc"
     camera: bool = False
     goniometer: bool = True     # publish goniometer bearings (off: the camera + vision bridge give them)
+    bearing_key: str = ""       # HMAC key file of the bearings (bridges.signing.PayloadKeys); "" = unsigned
     params: tuple[tuple[str, float], ...] = field(default_factory=tuple)
 
 
@@ -75,6 +77,7 @@ class SitlVehicle:
         self.config = config
         self.session = session
         self.signing = signing
+        self.bearing_keys = PayloadKeys(config.bearing_key, (config.vehicle,)) if config.bearing_key else None
         self.rover = Rover(scenario, vehicle=config.vehicle, seed=config.seed, params=dict(config.params),
                            camera=True if config.camera else None)
         self._inbox: queue.Queue = queue.Queue()
@@ -150,12 +153,18 @@ class SitlVehicle:
             self._publishers.append(self.session.liveliness().declare_token(
                 keys.liveliness_vehicle(cfg.prefix, cfg.vehicle)))
             if cfg.goniometer:
-                rover.bearing_sinks.append(lambda r: bearing_pub.put(r.to_message().to_bytes()))
+                rover.bearing_sinks.append(lambda r: self._put_bearing(bearing_pub, r.to_message().to_bytes()))
             rover.truth_sinks.append(truth_pub.put)
             if cfg.camera:
                 camera_pub = self.session.declare_publisher(keys.camera(cfg.prefix, cfg.vehicle))
                 self._publishers.append(camera_pub)
                 rover.camera_sinks.append(lambda r, payload: camera_pub.put(payload))
+
+    def _put_bearing(self, publisher: Any, payload: bytes) -> None:
+        if self.bearing_keys is None:
+            publisher.put(payload)
+        else:
+            publisher.put(payload, attachment=self.bearing_keys.sign(self.config.vehicle, payload))
 
     def _run(self) -> None:
         rover, cfg = self.rover, self.config

@@ -293,3 +293,56 @@ def test_the_sitl_signs_its_udp_link_too_an_unsigned_gcs_gets_no_effect(tmp_path
             assert wait_until(lambda: sim.state().armed, 5)
         finally:
             signed.close()
+
+
+def test_bearing_hmac_refuses_unsigned_and_forged_bearings(tmp_path):
+    """``bearing_key`` on the service and the SITL (one key per vehicle, ``{vehicle}`` in the
+    path): the signed mission completes; a rogue Zenoh peer's bearings on the vehicle's key
+    are refused and counted when unsigned, signed with another key, or a captured signed
+    bearing with its azimuth changed. The captured one played back unchanged passes the
+    check and is a duplicate (the MAC proves who wrote it, the (vehicle, seq, time) check
+    that it is not new)."""
+    from robustloc.bridges.signing import PayloadKeys, payload_mac
+
+    template = str(tmp_path / "bearing-{vehicle}.key")
+    generate_key_file(template.replace("{vehicle}", "1"))
+    other = load_key(generate_key_file(str(tmp_path / "other.key")))
+    pair = open_zenoh_pair()          # a: the service's session (listens), b: the SITL's
+    rogue = zenoh.open(zenoh_config(connect=(pair.endpoint,)))
+    captured: list[tuple[bytes, bytes | None]] = []   # what an eavesdropper on the service's link sees
+    sub = pair.a.declare_subscriber(keys.bearing("robustloc", 1), lambda s: captured.append(
+        (s.payload.to_bytes(), None if s.attachment is None else s.attachment.to_bytes())))
+    sim = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=3, lockstep=True, bearing_key=template), session=pair.b)
+    config = ServiceConfig(vehicles=(1,), max_steps=6, journal=str(tmp_path / "journal.db"), bearing_key=template)
+    try:
+        assert wait_until(lambda: len(list(pair.a.info.peers_zid())) == 2, 10), "rogue did not connect"
+        with Service(config, session=pair.a) as svc:
+            sim.start()
+            assert wait_until(lambda: len(captured) >= 2, 30), "no bearing seen on the wire"
+            payload, mac = captured[0]
+            assert mac == PayloadKeys(template, (1,)).sign(1, payload)   # the SITL signs what it publishes
+            changed = payload.replace(b'"azimuth":', b'"azimuth":0.5,"x":', 1)
+            pub = rogue.declare_publisher(keys.bearing("robustloc", 1))
+            pub.put(payload)                                              # unsigned
+            pub.put(payload, attachment=payload_mac(other, payload))      # another key
+            pub.put(changed, attachment=mac)                              # altered after signing
+            pub.put(payload, attachment=b"hmac-sha256:" + b"0" * 64)      # forged
+            pub.put(payload, attachment=mac)                              # a replay: valid, already journaled
+
+            def counters():
+                return {k: n for k, n in svc.core.diagnostics().counters.items() if k.startswith(("bearing.", "rej"))}
+
+            assert wait_until(lambda: counters().get("bearing.bad_signature", 0) == 3, 10), counters()
+            assert wait_until(lambda: counters().get("bearing.already_journaled", 0) >= 1, 10), counters()
+            assert counters().get("bearing.unsigned", 0) == 1
+            assert svc.wait(timeout=60), "signed mission did not complete"
+            state = svc.core.state()
+            assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: 6}
+            c = counters()
+            assert c["rejected.bearing"] == 4 and c["bearing.accepted"] == len(svc.core.est.bearings)
+        sim.stop()
+    finally:
+        sub.undeclare()
+        rogue.close()
+        pair.b.close()
+        pair.a.close()
