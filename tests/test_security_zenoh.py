@@ -13,6 +13,9 @@ placeholder paths and port substituted, so the examples themselves are what is t
   the ACL stands between a rogue and the rover): the service's targets drive the mission;
   an admitted observer reads telemetry but its targets and commands never reach the SITL;
   a stranger with a valid certificate but an unlisted name gets nothing at all.
+- ACL on the service: only the operator's config and mission requests reach the service
+  and only the sensor's bearings do; the observer, a stranger and the other identities
+  get no reply and change nothing (the config, the mission, the bearings the service saw).
 """
 
 from __future__ import annotations
@@ -28,9 +31,10 @@ import pytest
 import zenoh
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from conftest import free_port, wait_until
+from conftest import free_port, query_json, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink, new_mavlink
+from robustloc.bridges.messages import Bearing
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
 from robustloc.service.daemon import Service
@@ -83,6 +87,8 @@ def pki(tmp_path_factory) -> Path:
     make_cert(d, "ca", "robustloc-router", "router")
     make_cert(d, "ca", "robustloc-service", "service")
     make_cert(d, "ca", "robustloc-observer", "observer")
+    make_cert(d, "ca", "robustloc-operator", "operator")
+    make_cert(d, "ca", "robustloc-sensor", "sensor")
     make_cert(d, "ca", "stranger")
     make_cert(d, "other-ca", "robustloc-service", "impostor")   # the service's name, another CA
     return d
@@ -99,9 +105,10 @@ def example(name: str, out: Path, pki: Path, port: int, identity: str = "service
     return str(path)
 
 
-def rogue_config(port: int, pki: Path, cert: str | None, ca: bool = True, scheme: str = "tls") -> zenoh.Config:
+def rogue_config(port: int, pki: Path, cert: str | None, ca: bool = True, scheme: str = "tls",
+                 mode: str = "peer") -> zenoh.Config:
     conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps([f"{scheme}/127.0.0.1:{port}"]))
     tls = {"enable_mtls": True}
@@ -311,5 +318,75 @@ def test_acl_lets_only_the_service_command_the_vehicle(tmp_path, pki):
             sim.stop()
         inbox.close()
         for s in sessions:
+            s.close()
+        sim_session.close()
+
+
+def _answers(session: zenoh.Session, name: str, request: dict | None, window: float) -> list:
+    """Replies to a request on ``robustloc/service/<name>``, tried for up to ``window`` s
+    (a route may come up late) until one comes."""
+    key = keys.service_queryable("robustloc", name)
+    payload = {} if request is None else {"payload": json.dumps(request).encode()}
+    deadline = time.monotonic() + window
+    while True:
+        replies = [json.loads(r.ok.payload.to_bytes()) for r in session.get(key, timeout=0.5, **payload) if r.ok]
+        if replies or time.monotonic() > deadline:
+            return replies
+
+
+def test_acl_lets_only_the_operator_change_the_service_and_the_sensor_publish_bearings(tmp_path, pki):
+    port = free_port()
+    acl_conf = example("zenoh-acl.json5", tmp_path, pki, port)
+    peer_conf = example("zenoh-tls-peer.json5", tmp_path, pki, port)
+    sim_session = _open_listening(acl_conf)
+    sessions: dict[str, zenoh.Session] = {}
+    svc = sim = None
+    try:
+        svc, sim = _run_mission(tmp_path, sim_session, peer_conf, steps=8)
+        for name in ("observer", "operator", "sensor", "stranger"):
+            # clients of the listening node: it routes their traffic to and from the service
+            # (peers would only reach the node's own session)
+            sessions[name] = zenoh.open(rogue_config(port, pki, name, mode="client"))
+        assert wait_until(lambda: joined(svc.session) and all(joined(s) for s in sessions.values()), 10)
+        # the observer may read the service's state: its queries do get through
+        assert _answers(sessions["observer"], "state", None, 10), "the observer cannot read the service's state"
+        candidates = svc.core.config.candidates
+
+        def bearing_rejections() -> int:
+            return svc.core.diagnostics().counters.get("rejected.bearing", 0)
+
+        def put_bearing(session: zenoh.Session, vehicle: int) -> None:
+            # a well-formed bearing of a vehicle the service does not drive: if it arrives,
+            # the service counts it (rejected.bearing, "unknown vehicle N")
+            session.put(keys.bearing("robustloc", vehicle),
+                        Bearing(vehicle=vehicle, time=1.0, azimuth=0.5, frame="world", sigma=0.1).to_bytes())
+
+        # everyone but the operator: config and mission writes get no reply and change nothing;
+        # everyone but the sensor: bearings never reach the service
+        before = bearing_rejections()
+        for name in ("observer", "sensor", "stranger"):
+            assert _answers(sessions[name], "config", {"candidates": 91}, QUIET / 3) == [], name
+            assert _answers(sessions[name], "mission", {"command": "stop"}, 0.1) == [], name
+        for name in ("observer", "operator", "stranger"):
+            put_bearing(sessions[name], 7)
+        time.sleep(QUIET / 3)   # bounded: a refused bearing must not arrive in this window
+        assert svc.core.config.candidates == candidates and svc.core.counters["config.changes"] == 0
+        assert svc.core.mission != "stopped"
+        assert bearing_rejections() == before
+        assert not any("unknown vehicle 7" in r["reason"] for r in svc.core.rejections)
+        # the same from the identities allowed to: the sensor's bearing arrives (and is counted
+        # as of an unknown vehicle), the operator's change is applied
+        assert wait_until(lambda: put_bearing(sessions["sensor"], 8) or bearing_rejections() > before, 5, 0.1)
+        assert any("unknown vehicle 8" in r["reason"] for r in svc.core.rejections)
+        reply = _answers(sessions["operator"], "config", {"candidates": 100}, 10)
+        assert reply and reply[0]["ok"] is True and svc.core.config.candidates == 100
+        assert svc.wait(timeout=60), "mission under ACL did not complete"
+        assert query_json(svc.session, keys.service_queryable("robustloc", "state"))["config"]["candidates"] == 100
+    finally:
+        if svc is not None:
+            svc.stop()
+        if sim is not None:
+            sim.stop()
+        for s in sessions.values():
             s.close()
         sim_session.close()
