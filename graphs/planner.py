@@ -275,6 +275,9 @@ def _guard_setup(state: PlannerState, criterion: Criterion, guard: TrapGuard):
 
 
 _REFINE_STEPS = np.arange(21.0)
+REFINE_ROUNDS = 3
+#: headings the local refinement scores beyond the grid (REFINE_ROUNDS grids of 21)
+REFINE_SCORED = REFINE_ROUNDS * _REFINE_STEPS.size
 
 
 def _refine_offsets(width: float) -> np.ndarray:
@@ -294,7 +297,7 @@ def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
     heading, score = float(headings[best]), float(scores[best])
     if refine and not fallback:
         width = 2.0 * np.pi / headings.size
-        for _ in range(3):
+        for _ in range(REFINE_ROUNDS):
             fine = heading + _refine_offsets(width)
             fs = scorer(state, criterion.family, fine, names)[criterion.name]
             ok = guard.feasible(fine, state.current, state.source, state.step, sigma_max) & np.isfinite(fs)

@@ -30,14 +30,16 @@ from typing import Any
 
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.mission import MissionModel
+from robustloc.graphs.planner import REFINE_SCORED
 from robustloc.graphs.policy import canonical_rule_name, parse_rule
 from robustloc.scenario_files import load_mission
 
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("graph", "implicit")
-#: the planner's bounds: candidate headings, and candidates x horizon (scored bearings) a
-#: plan; at the bound a plan takes about 10 ms and 10-20 MB (``python benchmarks/planner.py``)
+#: the planner's bounds: candidate headings, and (candidates + refinement) x horizon
+#: (scored bearings) a plan; at the bound a plan takes about 10 ms and 10-20 MB
+#: (``python benchmarks/planner.py``)
 MAX_CANDIDATES = 36_000
 PLAN_BUDGET = 144_000
 #: s of CPU one plan may take; a run-time config change whose trial plan takes longer is refused
@@ -130,6 +132,17 @@ class ServiceConfig:
 
 
 
+def plan_work(candidates: int, refine: bool, horizon: int) -> int:
+    """Bearings one plan scores: every candidate heading (and the refinement's) over the horizon."""
+    return (candidates + (REFINE_SCORED if refine else 0)) * horizon
+
+
+def max_candidates(criterion: str, refine: bool = True) -> int:
+    """The most candidate headings the planner's budget allows with ``criterion``."""
+    horizon = parse_rule(criterion).horizon
+    return min(MAX_CANDIDATES, PLAN_BUDGET // horizon - (REFINE_SCORED if refine else 0))
+
+
 def _coerce(name: str, value: Any) -> Any:
     """Check one value's type against the dataclass field; tuples from lists."""
     default = getattr(ServiceConfig, name, None) if name != "warnings" else ()
@@ -173,10 +186,12 @@ def _validate(c: ServiceConfig) -> None:
         raise ConfigError(f"criterion: {exc}") from exc
     object.__setattr__(c, "criterion", key)
     horizon = parse_rule(key).horizon
-    work = c.candidates * horizon
+    work = plan_work(c.candidates, c.refine, horizon)
     if work > PLAN_BUDGET:
-        raise ConfigError(f"candidates {c.candidates} x horizon {horizon} of {key} = {work} exceeds "
-                          f"the planner's budget of {PLAN_BUDGET} scored bearings a plan (one plan <= 50 ms, <= 64 MB)")
+        refine = f" + {REFINE_SCORED} refined" if c.refine else ""
+        raise ConfigError(f"candidates {c.candidates}{refine} x horizon {horizon} of {key} = {work} exceeds the "
+                          f"planner's budget of {PLAN_BUDGET} scored bearings a plan (one plan <= 50 ms, <= 64 MB); "
+                          f"at most {max_candidates(key, c.refine)} candidates with it")
     if c.on_complete not in ON_COMPLETE:
         raise ConfigError(f"on_complete must be one of {', '.join(ON_COMPLETE)}, got {c.on_complete!r}")
     if c.estimator not in ESTIMATORS:

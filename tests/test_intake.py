@@ -76,11 +76,16 @@ def test_planner_budget_bounds_a_plan_and_a_journaled_oversized_setting_is_refus
     import pytest
 
     from robustloc.errors import ConfigError
-    from robustloc.service.config import MAX_CANDIDATES, PLAN_BUDGET
+    from robustloc.service.config import max_candidates
 
     with pytest.raises(ConfigError, match="budget"):
         ServiceConfig(criterion="lookahead-d", candidates=100_000)
-    for criterion, candidates in (("posterior-d", MAX_CANDIDATES), ("lookahead-d", PLAN_BUDGET // 20)):
+    at_bound = max_candidates("lookahead-d")
+    with pytest.raises(ConfigError, match=f"at most {at_bound} candidates"):   # the refinement counts too
+        ServiceConfig(criterion="lookahead-d", candidates=at_bound + 1)
+    assert ServiceConfig(criterion="lookahead-d", candidates=at_bound + 1, refine=False).candidates == at_bound + 1
+    for criterion in ("posterior-d", "lookahead-d"):
+        candidates = max_candidates(criterion)
         (tmp_path / criterion).mkdir()
         core, journal = _core(tmp_path / criterion)
         try:
