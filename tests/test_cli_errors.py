@@ -14,8 +14,8 @@ import threading
 
 import pytest
 import zenoh
-
 from conftest import free_port, query_json, wait_until, zenoh_config
+
 from robustloc.cli import main
 from robustloc.service import journal as journal_module
 

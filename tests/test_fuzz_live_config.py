@@ -16,10 +16,10 @@ import re
 import threading
 
 import pytest
+from conftest import open_zenoh_pair, query_json, wait_until
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import open_zenoh_pair, query_json, wait_until
 from robustloc.bridges import keys
 from robustloc.graphs.policy import RULES
 from robustloc.service.config import MAX_CANDIDATES, ServiceConfig, max_candidates
@@ -37,7 +37,7 @@ CONFIG = keys.service_queryable("robustloc", "config")
 def _status(name: str) -> int:
     """A ``/proc/self/status`` field in bytes (VmRSS, VmHWM)."""
     with open("/proc/self/status") as fh:
-        return 1024 * int(re.search(rf"^{name}:\s+(\d+) kB", fh.read(), re.M)[1])
+        return 1024 * int(re.search(rf"^{name}:\s+(\d+) kB", fh.read(), re.MULTILINE)[1])
 
 
 def _reset_peak_rss() -> bool:
