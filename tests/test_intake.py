@@ -117,3 +117,43 @@ def test_planner_budget_bounds_a_plan_and_a_journaled_oversized_setting_is_refus
         assert core.config.candidates == 360 and core.counters["restore.config_refused"] == 1
         assert "refused on restore" in core.rejections[-1]["reason"]
     assert json.loads(json.dumps(core.state()["counters"]))["restore.config_refused"] == 1
+
+
+def test_a_valid_change_the_planner_cannot_run_is_rolled_back_and_journaled_as_refused(tmp_path, monkeypatch):
+    """The worker tries a valid change with one plan before taking it: when that plan fails
+    (here an allocation, as a too large setting would) or takes more than PLAN_CPU_LIMIT s
+    of CPU, the reply is ``ok: false`` with the reason, the config stays, the refusal is
+    journaled and counted, and a restart does not apply it."""
+    import json
+
+    import robustloc.service.api as api
+    import robustloc.service.core as core_module
+
+    real = core_module.next_heading
+
+    def allocates(know, rule, rng):
+        if rule.candidates > 1000:
+            raise MemoryError("Unable to allocate 763. MiB for an array with shape (100000, 1000)")
+        return real(know, rule, rng)
+
+    monkeypatch.setattr(core_module, "next_heading", allocates)
+    core, journal = _core(tmp_path)
+    try:
+        reply = core.request("config", json.dumps({"candidates": 2000}).encode())
+        assert reply["ok"] is False and "cannot apply" in reply["error"] and "MemoryError" in reply["error"]
+        assert core.config.candidates == 360 and core.counters["config.refused"] == 1
+        assert core.request("config", b'{"candidates": 900}')["ok"] is True and core.config.candidates == 900
+        monkeypatch.setattr(api, "PLAN_CPU_LIMIT", 0.0)   # no plan is that fast: every change is refused
+        reply = core.request("config", b'{"candidates": 500}')
+        assert reply["ok"] is False and "ms of CPU" in reply["error"] and core.config.candidates == 900
+        events = [e.payload for e in journal.events(("config",))]
+    finally:
+        journal.close()
+    refused = [p for p in events if p.get("reason") == "refused"]
+    assert [p["refused"] for p in refused] == [{"candidates": 2000}, {"candidates": 500}]
+    assert all("config" not in p and "cannot apply" in p["error"] for p in refused)
+    monkeypatch.setattr(core_module, "next_heading", real)
+    with Journal(tmp_path / "j.db") as j:   # a restart: the applied change stays, the refused ones never apply
+        again = ServiceCore(ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False), j,
+                            Outputs(), clock=lambda: 10.0)
+        assert again.config.candidates == 900 and again.counters["restore.config_refused"] == 0
