@@ -126,7 +126,7 @@ def test_a_valid_change_the_planner_cannot_run_is_rolled_back_and_journaled_as_r
     journaled and counted, and a restart does not apply it."""
     import json
 
-    import robustloc.service.api as api
+    from robustloc.service import api
     import robustloc.service.core as core_module
 
     real = core_module.next_heading
