@@ -4,6 +4,7 @@ and the SITL's idempotent re-sent target (a restarted service's re-send is no ne
 from __future__ import annotations
 
 import numpy as np
+from test_policy import Outputs, _mav, _wire
 
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
@@ -12,7 +13,6 @@ from robustloc.service.journal import Journal
 from robustloc.service.vehicles import Mission
 from robustloc.sim.protocol import Rover
 from robustloc.sim.scenarios import PRESETS
-from test_policy import Outputs, _mav, _wire
 
 
 def _core(tmp_path):
@@ -126,8 +126,8 @@ def test_a_valid_change_the_planner_cannot_run_is_rolled_back_and_journaled_as_r
     journaled and counted, and a restart does not apply it."""
     import json
 
-    from robustloc.service import api
     import robustloc.service.core as core_module
+    from robustloc.service import api
 
     real = core_module.next_heading
 
