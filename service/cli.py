@@ -32,6 +32,11 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-guard", action="store_const", const=False, dest="guard", help="turn the trap guard off")
 
 
+def add_allow_unknown(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--allow-unknown", action="store_true", dest="allow_unknown",
+                   help="warn about unknown sections and keys of --config instead of refusing them")
+
+
 def register(sub: Any) -> None:
     p = sub.add_parser("serve", help="run the estimation service (the daemon)")
     p.add_argument("--config", help="service TOML file (every key has a default; see README)")
@@ -45,6 +50,10 @@ def register(sub: Any) -> None:
                    help="record each vehicle's MAVLink traffic to DIR/vehicle-<id>.tlog (MAVProxy's format)")
     p.add_argument("--print-config", action="store_true",
                    help="print the configuration (defaults, then --config, then these flags) as TOML and exit")
+    p.add_argument("--bearing-key", dest="bearing_key", metavar="FILE",
+                   help="refuse bearings without an HMAC by this key file (as --signing-key; "
+                        "{vehicle} in the path: one key per vehicle)")
+    add_allow_unknown(p)
     add_common(p)
     add_zenoh_arguments(p)
     p.set_defaults(func=run_serve)
@@ -52,6 +61,7 @@ def register(sub: Any) -> None:
     r = sub.add_parser("replay", help="recompute the estimates of a journal offline and print them")
     r.add_argument("journal", help="journal file written by serve/demo")
     r.add_argument("--config", help="service TOML file the journal was written with (noise model)")
+    add_allow_unknown(r)
     r.add_argument("--every", type=int, default=10, help="print every N-th estimate (default 10)")
     r.add_argument("--json", action="store_true", help="print one JSON object per estimate")
     r.set_defaults(func=run_replay)
@@ -69,7 +79,7 @@ def _overrides(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, An
 
 def run_serve(args: argparse.Namespace) -> int:
 
-    over = _overrides(args, ("journal", "vehicles", "prefix", "scenario", "signing_key", "criterion",
+    over = _overrides(args, ("journal", "vehicles", "prefix", "scenario", "signing_key", "bearing_key", "criterion",
                              "candidates", "estimator", "max_steps", "guard", "lag"))
     if args.zenoh_listen:
         over["zenoh_listen"] = tuple(args.zenoh_listen)
@@ -81,7 +91,7 @@ def run_serve(args: argparse.Namespace) -> int:
         over["zenoh_mode"] = args.zenoh_mode
     if args.zenoh_multicast_scouting:
         over["zenoh_multicast_scouting"] = True
-    config = load_config(args.config, over)
+    config = load_config(args.config, over, allow_unknown=args.allow_unknown)
     if args.print_config:
         print(to_toml(config), end="")
         return 0
@@ -102,8 +112,10 @@ def run_serve(args: argparse.Namespace) -> int:
             next_report = time.monotonic() + WAIT_REPORT
             next_ping = time.monotonic()
             while not stop.wait(0.2):
+                if isinstance(svc.error, RobustlocError):   # a known fail-stop (the journal cannot write)
+                    raise RobustlocError(f"service stopped: {svc.error}")
                 if svc.error is not None:
-                    raise RobustlocError(f"worker died: {svc.error}")
+                    raise RobustlocError(f"worker died: {svc.error!r}")
                 if watchdog is not None and time.monotonic() >= next_ping and svc.worker_alive():
                     next_ping = time.monotonic() + watchdog
                     sdnotify.notify("WATCHDOG=1")   # none while the worker is stuck: systemd restarts us
@@ -124,7 +136,7 @@ def run_replay(args: argparse.Namespace) -> int:
     if args.every < 1:
         raise ConfigError(f"--every must be a positive integer, got {args.every}")
     # the graph the live run built (its estimator, lag, scenario), whatever the defaults now
-    events, timed = replay_journal(args.journal, args.config)
+    events, timed = replay_journal(args.journal, args.config, allow_unknown=args.allow_unknown)
     snaps = [snap for _wall, snap in timed]
     if not snaps:
         print(f"{args.journal}: {len(events)} events, no bearing")

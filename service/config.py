@@ -11,9 +11,9 @@ Every key has a default; the README lists them all. A TOML file (read with
     [zenoh]
     listen = ["tcp/127.0.0.1:7447"]
 
-Unknown keys are warned about (and listed in :attr:`ServiceConfig.warnings`), wrong
-types and out-of-range values raise :class:`robustloc.errors.ConfigError` with one
-clear line. Three keys can change at run time through the ``service/config``
+Unknown sections and keys, wrong types and out-of-range values raise
+:class:`robustloc.errors.ConfigError` with one clear line (``allow_unknown``: unknown
+ones are warned about instead and listed in :attr:`ServiceConfig.warnings`). Three keys can change at run time through the ``service/config``
 queryable: ``criterion`` (a decision rule name of :mod:`robustloc.graphs.policy`, which
 fixes the horizon), ``candidates``, ``step`` (plus ``refine``, ``guard``, ``max_steps``,
 ``covariance_budget``), see :data:`RUNTIME_KEYS`.
@@ -30,6 +30,7 @@ from typing import Any
 
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.mission import MissionModel
+from robustloc.graphs.planner import REFINE_SCORED
 from robustloc.graphs.records import EstimatorConfig
 from robustloc.graphs.policy import canonical_rule_name, parse_rule
 from robustloc.scenario_files import load_mission
@@ -37,11 +38,14 @@ from robustloc.scenario_files import load_mission
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("graph", "implicit")
-#: the planner's bounds: candidate headings, and candidates x bearings scored per candidate
-#: (policy.Rule.scored_bearings: the horizon, times the hypotheses of the expected family) a
-#: plan; at the bound a plan takes about 10 ms and 10-20 MB (``python benchmarks/planner.py``)
+#: the planner's bounds: candidate headings, and (candidates + refinement) x bearings scored
+#: per candidate (policy.Rule.scored_bearings: the horizon, times the hypotheses of the
+#: expected family) a plan; at the bound a plan takes about 10 ms and 10-20 MB
+#: (``python benchmarks/planner.py``)
 MAX_CANDIDATES = 36_000
 PLAN_BUDGET = 144_000
+#: s of CPU one plan may take; a run-time config change whose trial plan takes longer is refused
+PLAN_CPU_LIMIT = 0.05
 #: the service's default MAVLink system id: distinct from the 255 of MAVProxy, QGroundControl
 #: and Mission Planner (a ground station alongside must stay distinguishable) and from the
 #: low ids vehicles take; an autopilot's SYSID_MYGCS names it when the service's heartbeat,
@@ -86,6 +90,7 @@ class ServiceConfig:
     on_complete: str = "hold"               # at the mission's end (and on shutdown): hold | disarm | rtl | none
     auto_resume_after_own_failsafe: bool = False   # re-take a vehicle that failsafed while its link was lost
     signing_key: str = ""                   # path to a 32-byte MAVLink 2 key file (0600); "" = off
+    bearing_key: str = ""                   # HMAC key file(s) of bearings, as signing_key; {vehicle} -> id; "" = off
     zenoh_mode: str = "peer"
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
@@ -130,6 +135,18 @@ class ServiceConfig:
 
 
 
+def plan_work(candidates: int, refine: bool, per_candidate: int) -> int:
+    """Bearings one plan scores: every candidate heading (and the refinement's), each
+    scoring ``per_candidate`` bearings (policy.Rule.scored_bearings)."""
+    return (candidates + (REFINE_SCORED if refine else 0)) * per_candidate
+
+
+def max_candidates(criterion: str, refine: bool = True) -> int:
+    """The most candidate headings the planner's budget allows with ``criterion``."""
+    per_candidate = parse_rule(criterion).scored_bearings
+    return min(MAX_CANDIDATES, PLAN_BUDGET // per_candidate - (REFINE_SCORED if refine else 0))
+
+
 def _coerce(name: str, value: Any) -> Any:
     """Check one value's type against the dataclass field; tuples from lists."""
     default = getattr(ServiceConfig, name, None) if name != "warnings" else ()
@@ -172,12 +189,13 @@ def _validate(c: ServiceConfig) -> None:
     except InputError as exc:
         raise ConfigError(f"criterion: {exc}") from exc
     object.__setattr__(c, "criterion", key)
-    per_candidate = parse_rule(key).scored_bearings
-    work = c.candidates * per_candidate
+    rule = parse_rule(key)
+    work = plan_work(c.candidates, c.refine, rule.scored_bearings)
     if work > PLAN_BUDGET:
-        raise ConfigError(f"candidates {c.candidates} x {per_candidate} bearings scored per candidate by {key} "
-                          f"= {work} exceeds "
-                          f"the planner's budget of {PLAN_BUDGET} scored bearings a plan (one plan <= 50 ms, <= 64 MB)")
+        refine = f" + {REFINE_SCORED} refined" if c.refine else ""
+        raise ConfigError(f"candidates {c.candidates}{refine} x {rule.scored_bearings} bearings scored per candidate "
+                          f"by {key} = {work} exceeds the planner's budget of {PLAN_BUDGET} scored bearings a plan "
+                          f"(one plan <= 50 ms, <= 64 MB); at most {max_candidates(key, c.refine)} candidates with it")
     if c.on_complete not in ON_COMPLETE:
         raise ConfigError(f"on_complete must be one of {', '.join(ON_COMPLETE)}, got {c.on_complete!r}")
     if c.estimator not in ESTIMATORS:
@@ -221,11 +239,14 @@ def zenoh_field(key: str) -> str:
     return "zenoh_config" if key == "config_file" else f"zenoh_{key}"
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> ServiceConfig:
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None, *,
+                allow_unknown: bool = False) -> ServiceConfig:
     """Defaults, then the TOML file at ``path`` (if given), then ``overrides`` (CLI flags).
 
-    Missing or unreadable file, bad TOML, wrong types: ConfigError. Unknown keys: a
-    warning (logged and kept in ``warnings``).
+    Missing or unreadable file, bad TOML, wrong types, unknown sections or keys (a typo
+    would otherwise run with the default): ConfigError. With ``allow_unknown`` (a file
+    shared with a newer version) unknown ones are a warning instead (logged and kept in
+    ``warnings``).
     """
     data: dict[str, Any] = {}
     warnings: list[str] = []
@@ -264,6 +285,9 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     coerced = {}
     for k, v in data.items():
         coerced[k] = _coerce(k, v)
+    if warnings and not allow_unknown:
+        raise ConfigError(f"config file {path}: {'; '.join(w.removesuffix(' ignored') for w in warnings)} "
+                          "(--allow-unknown to ignore)")
     for w in warnings:
         log.warning("%s", w)
     return ServiceConfig(**coerced, warnings=tuple(warnings))

@@ -38,13 +38,13 @@ import zenoh.ext
 
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
-from robustloc.bridges.signing import SigningConfig, load_key
+from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import TlogWriter
-from robustloc.bridges.zenoh_session import ZenohSettings, describe, open_session
+from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
 from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
-from robustloc.service.journal import Journal, JournalError
+from robustloc.service.journal import Journal, JournalError, check_journal_path, check_single_writer
 from robustloc.service.vehicles import Link
 
 log = logging.getLogger(__name__)
@@ -117,9 +117,18 @@ class Service:
         self.tlog_dir = None if tlog_dir is None else Path(tlog_dir)
         self._tlogs: list[TlogWriter] = []
         self._own_session = session is None
+        # everything that can refuse the start is checked before anything is written: the key
+        # files (mode, size), the scenario, the Zenoh settings, the journal's path and its lock
         if config.signing_key:
-            load_key(config.signing_key)  # refuse a bad key file (mode, size) before the journal is written
-        self.journal = Journal(config.journal, exclusive=True)   # one writer: a second service fails here
+            load_key(config.signing_key)
+        if config.bearing_key:
+            PayloadKeys(config.bearing_key, config.vehicles)
+        config.mission()
+        if session is None:
+            make_config(zenoh_settings(config))
+        check_journal_path(config.journal)
+        check_single_writer(config.journal)   # one writer: a second service fails here
+        self.journal: Journal | None = None   # made by start(), once the session is open
         self.session = session
         self.links: dict[int, MavlinkLink] = {}
         self.publishers: dict[str, Any] = {}
@@ -151,13 +160,15 @@ class Service:
                 settings = zenoh_settings(self.config)
                 self.session = open_session(settings)
                 self.zenoh_where = describe(settings)
+            self.journal = Journal(self.config.journal, exclusive=True)
             p = self.config.prefix
             signing = None
             if self.config.signing_key:
                 signing = SigningConfig(key_file=self.config.signing_key)
             for v in self.config.vehicles:
                 link = MavlinkLink(self.session, v, side="gcs", prefix=p, source_system=self.config.system_id,
-                                   source_component=self.config.component_id, signing=signing, inline=True)
+                                   source_component=self.config.component_id, signing=signing, inline=True,
+                                   recv_queue=False)
                 link.add_callback(lambda msg, v=v: self._enqueue(("mavlink", v, msg)))
                 self.links[v] = link
                 if self.tlog_dir is not None:
@@ -343,7 +354,8 @@ class Service:
             vehicle = int(parts[-2])
         except (ValueError, IndexError):
             vehicle = -1
-        self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter()))
+        attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+        self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter(), attachment))
 
     def _on_query(self, name: str, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -385,6 +397,9 @@ class Service:
                     self._refresh_snapshots()
             core.shutdown()   # stopping: leave no vehicle driving with nobody watching
             self._refresh_snapshots()
+        except JournalError as exc:   # fail-stop on a known cause (disk full, I/O error): one line
+            self.error = exc
+            log.error("service stopped: the journal cannot write (%s); nothing more is accepted", exc)
         except BaseException as exc:  # noqa: BLE001 - reported, then the heartbeat stops
             self.error = exc
             log.exception("service worker died: %s", exc)
@@ -395,7 +410,7 @@ class Service:
         kind = item[0]
         try:
             if kind == "bearing":
-                core.handle_bearing_payload(item[1], item[2], now, received=item[3])
+                core.handle_bearing_payload(item[1], item[2], now, received=item[3], attachment=item[4])
             elif kind == "mavlink":
                 core.handle_mavlink(item[1], item[2], now)
             elif kind == "query":

@@ -27,11 +27,12 @@ COLUMNS = ("update", "wall_time", "bearings", "observable", "source_x", "source_
            "cov_xx", "cov_xy", "cov_yy", "sigma_max", "reason")
 
 
-def replay_journal(journal: str | Path, config: str | Path | None = None,
+def replay_journal(journal: str | Path, config: str | Path | None = None, *, allow_unknown: bool = False,
                    ) -> tuple[list[JournalEvent], list[tuple[float | None, EstimateSnapshot]]]:
     """A journal's events and its replayed ``(wall, snapshot)`` pairs, with the graph the
-    live run built (its journaled estimator, lag and scenario; ``config`` for the rest)."""
-    cfg = load_config(config, {"journal": str(journal)})
+    live run built (its journaled estimator, lag and scenario; ``config`` for the rest;
+    ``allow_unknown``: unknown keys in it are warnings, as load_config)."""
+    cfg = load_config(config, {"journal": str(journal)}, allow_unknown=allow_unknown)
     with open_existing(journal) as j:
         events = list(j.events())
     _est, timed = replay_timed(events, journaled_estimator_config(events, cfg))
