@@ -16,6 +16,7 @@ from typing import Any
 
 from robustloc.bridges import keys
 from robustloc.bridges.router import ENDPOINT_ROLES, UdpRouter
+from robustloc.bridges.signing import PayloadKeys
 from robustloc.bridges.vision import VisionBridge, VisionSettings
 from robustloc.bridges.zenoh_session import add_zenoh_arguments, open_session, settings_from_args
 from robustloc.errors import InputError
@@ -49,6 +50,9 @@ def register(subparsers: Any) -> None:
     vis.add_argument("--sigma-px", type=float, default=0.5, help="centroid noise, px (default 0.5)")
     vis.add_argument("--to-world", action="store_true",
                      help="rotate body-frame bearings to the world frame with the frame's heading")
+    vis.add_argument("--bearing-key", dest="bearing_key", metavar="FILE",
+                     help="sign each bearing with an HMAC by this key file, as the service's --bearing-key "
+                          "({vehicle} in the path: one key per vehicle)")
     vis.set_defaults(func=run_vision)
 
 
@@ -96,8 +100,9 @@ def run_vision(args: argparse.Namespace, stop: threading.Event | None = None,
         raise InputError("--duration must be >= 0 s")
     settings = VisionSettings(threshold=args.threshold, min_area=args.min_area, sigma_px=args.sigma_px,
                               to_world=args.to_world)
+    signer = PayloadKeys(args.bearing_key, (args.vehicle,)) if getattr(args, "bearing_key", None) else None
     with open_session(settings_from_args(args)) as session, \
-            VisionBridge(session, args.vehicle, args.prefix, settings) as bridge:
+            VisionBridge(session, args.vehicle, args.prefix, settings, bearing_keys=signer) as bridge:
         if on_ready is not None:
             on_ready(bridge)
         _wait_for_stop(args.duration, stop)

@@ -25,6 +25,7 @@ from robustloc.bridges import keys
 from robustloc.bridges.detector import NO_BLOB, SEVERAL_BLOBS, detect_source
 from robustloc.bridges.frames import FrameError, decode_frame
 from robustloc.bridges.messages import Bearing, Diagnostics, Rejection
+from robustloc.bridges.signing import PayloadKeys
 from robustloc.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -70,8 +71,10 @@ class VisionBridge:
     """
 
     def __init__(self, session: zenoh.Session, vehicle: int, prefix: str = keys.DEFAULT_PREFIX,
-                 settings: VisionSettings | None = None) -> None:
+                 settings: VisionSettings | None = None, bearing_keys: PayloadKeys | None = None) -> None:
         self.vehicle = keys.check_vehicle(vehicle)
+        #: HMAC of each bearing published (a service with ``bearing_key`` refuses unsigned ones)
+        self.bearing_keys = bearing_keys
         self.prefix = keys.check_prefix(prefix)
         self.settings = settings or VisionSettings()
         self.camera_key = keys.camera(prefix, vehicle)
@@ -127,7 +130,11 @@ class VisionBridge:
             azimuth, frame = azimuth + meta.heading, "world"  # type: ignore[operator]
         bearing = Bearing(vehicle=self.vehicle, time=meta.time, azimuth=azimuth, frame=frame,  # type: ignore[arg-type]
                           sigma=det.sigma, sensor="camera", seq=meta.seq)  # type: ignore[arg-type]
-        self._bearing_pub.put(bearing.to_bytes())
+        payload = bearing.to_bytes()
+        if self.bearing_keys is None:
+            self._bearing_pub.put(payload)
+        else:
+            self._bearing_pub.put(payload, attachment=self.bearing_keys.sign(self.vehicle, payload))
         self._count("bearings")
         for fn in list(self._callbacks):
             try:

@@ -40,6 +40,7 @@ from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.cli import add_common
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
+from robustloc.sim.plots import map_axes
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
@@ -200,8 +201,6 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from robustloc.sim.plots import map_axes
 
     fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
     # world frame: x north, y east; plotted as a map, east to the right, north up (sim.plots.map_axes)

@@ -346,3 +346,29 @@ def test_bearing_hmac_refuses_unsigned_and_forged_bearings(tmp_path):
         rogue.close()
         pair.b.close()
         pair.a.close()
+
+
+def test_camera_bearings_signed_by_the_vision_bridge_reach_a_service_that_requires_them(tmp_path):
+    """The camera path under ``bearing_key``: the SITL renders frames (no goniometer), the
+    vision bridge signs each bearing it publishes, and the service, which refuses unsigned
+    bearings, completes the mission on them; every bearing it accepted came from the camera."""
+    from robustloc.bridges.signing import PayloadKeys
+    from robustloc.bridges.vision import VisionBridge
+
+    key = generate_key_file(str(tmp_path / "bearing.key"))
+    pair = open_zenoh_pair()
+    sim = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=5, lockstep=True, camera=True, goniometer=False),
+                      session=pair.b)
+    config = ServiceConfig(vehicles=(1,), max_steps=5, journal=str(tmp_path / "journal.db"), bearing_key=key)
+    try:
+        with VisionBridge(pair.b, 1, bearing_keys=PayloadKeys(key, (1,))) as bridge, \
+                Service(config, session=pair.a) as svc:
+            sim.start()
+            assert svc.wait(timeout=90), ("mission did not complete", svc.core.diagnostics().counters)
+            counters = svc.core.diagnostics().counters
+            assert counters.get("bearing.unsigned", 0) == 0 and counters.get("bearing.bad_signature", 0) == 0
+            assert counters["bearing.accepted"] >= 5 and bridge.counters["bearings"] >= counters["bearing.accepted"]
+        sim.stop()
+    finally:
+        pair.b.close()
+        pair.a.close()
