@@ -182,7 +182,7 @@ class _Frame:
         var = np.maximum(np.where(before, resid, gx * yx + gy * yy - gag), 0.0)
         sig = np.sqrt(sig0 * sig0 + var)
         e = np.arctan2(dy, dx) - z
-        e = (e - 2.0 * np.pi * np.floor((e + np.pi) / (2.0 * np.pi))) / sig
+        e = wrap_angle(e) / sig
         positions = np.stack([ux, uy], axis=1)
         if not jacobian:
             return None, e, positions, sig

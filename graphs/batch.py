@@ -28,6 +28,7 @@ from robustloc.errors import ObservabilityError
 from robustloc.graphs.factors import (azimuth_factor, bearing_noise, body_bearing_factor, odometry_factor,
                                       robust_loss, robust_weight)
 from robustloc.graphs.keys import SOURCE_KEY, pose_key
+from robustloc.graphs.models import wrap_angle
 
 #: ranges of the hypotheses along each reference bearing line, in units of the path's extent
 HYPOTHESIS_RANGES = np.geomspace(1e-2, 1e4, 49)
@@ -46,10 +47,6 @@ class SourceSolution:
     info: np.ndarray
     z: np.ndarray
     hypotheses: int
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return a - 2.0 * np.pi * np.floor((a + np.pi) / (2.0 * np.pi))
 
 
 #: sources x bearings evaluated at once by :func:`source_chi2`: its temporaries stay near
@@ -75,7 +72,7 @@ def source_chi2(s: np.ndarray, u: np.ndarray, m: np.ndarray, sigma: np.ndarray, 
 
 def _source_chi2(s: np.ndarray, u, m, sigma, loss: str, k: float) -> np.ndarray:
     d = s[..., None, :] - u
-    z = _wrap(np.arctan2(d[..., 1], d[..., 0]) - m) / sigma
+    z = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - m) / sigma
     return 2.0 * np.sum(robust_loss(z, loss, k), axis=-1)
 
 
@@ -88,7 +85,7 @@ def _refine(s: np.ndarray, u, m, sigma, loss, k, iterations: int = 50) -> tuple[
     for _ in range(iterations):
         dx, dy = s[0] - u[:, 0], s[1] - u[:, 1]
         rho2 = np.maximum(dx * dx + dy * dy, 1e-300)
-        z = _wrap(np.arctan2(dy, dx) - m) / sigma
+        z = wrap_angle(np.arctan2(dy, dx) - m) / sigma
         w = robust_weight(z, loss, k)
         jx, jy = -dy / rho2 / sigma, dx / rho2 / sigma
         h00, h01, h11 = float(np.sum(w * jx * jx)), float(np.sum(w * jx * jy)), float(np.sum(w * jy * jy))
@@ -165,7 +162,7 @@ def solve_source(positions, azimuths, sigmas, loss: str = "none", k: float = 3.0
         raise ObservabilityError("no finite source hypothesis")
     d = best_s - u
     rho2 = np.maximum(np.sum(d * d, axis=1), 1e-300)
-    z = _wrap(np.arctan2(d[:, 1], d[:, 0]) - m) / sig
+    z = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - m) / sig
     w = robust_weight(z, loss, k)
     jac = np.stack([-d[:, 1], d[:, 0]], axis=1) / rho2[:, None] / sig[:, None]
     info = (jac * w[:, None]).T @ jac
@@ -250,7 +247,7 @@ def _world_bearings(rows: np.ndarray, poses: dict) -> tuple[np.ndarray, np.ndarr
         p = poses[int(r[0])][int(r[1])]
         u[i] = p[:2]
         m[i] = r[2] + (p[2] if r[3] > 0 else 0.0)
-    return u, _wrap(m)
+    return u, wrap_angle(m)
 
 
 def records_graph(est, keep=None, loss: str = "none", k: float = 3.0) -> gtsam.NonlinearFactorGraph:
@@ -361,7 +358,7 @@ def batch_optimum(est, starts: int = 3, max_iterations: int = 200, gate: bool = 
                                res.atPose2(pose_key(v, i)).theta()] for i in range(len(p))]) for v, p in dr.items()}
         u, m = _world_bearings(rows, poses)
         s = res.atPoint2(SOURCE_KEY)
-        z = _wrap(np.arctan2(s[1] - u[:, 1], s[0] - u[:, 0]) - m) / rows[:, 4]
+        z = wrap_angle(np.arctan2(s[1] - u[:, 1], s[0] - u[:, 0]) - m) / rows[:, 4]
         keep = np.abs(z) <= gate_sigmas
         if not keep.all() and keep.sum() >= 2:
             graph = build(keep)

@@ -31,10 +31,6 @@ from robustloc.graphs.models import MotionNoise, wrap_angle
 ODOMETRY_STD_FLOOR = 1e-6
 
 
-def _wrap(a: float) -> float:
-    return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
-
-
 def azimuth_error(pose: gtsam.Pose2, source: np.ndarray, measured: float, jacobians: list | None = None) -> np.ndarray:
     """``wrap(atan2(d_y, d_x) - m)`` with ``d = s - t`` (rad).
 
@@ -44,7 +40,7 @@ def azimuth_error(pose: gtsam.Pose2, source: np.ndarray, measured: float, jacobi
     t = pose.translation()
     dx, dy = source[0] - t[0], source[1] - t[1]
     rho2 = dx * dx + dy * dy
-    err = _wrap(math.atan2(dy, dx) - measured)
+    err = wrap_angle(math.atan2(dy, dx) - measured)
     if jacobians is not None:
         if rho2 <= 0.0:
             g = np.zeros(2)
@@ -65,7 +61,7 @@ def odometry_error(pose_a: gtsam.Pose2, pose_b: gtsam.Pose2, displacement: np.nd
     """
     ta, tb = pose_a.translation(), pose_b.translation()
     err = np.array([tb[0] - ta[0] - displacement[0], tb[1] - ta[1] - displacement[1],
-                    _wrap(pose_b.theta() - heading)])
+                    wrap_angle(pose_b.theta() - heading)])
     if jacobians is not None:
         ha = np.zeros((3, 3))
         ha[:2, :2] = -pose_a.rotation().matrix()

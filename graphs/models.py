@@ -21,7 +21,13 @@ SQRT3 = math.sqrt(3.0)
 
 def wrap_angle(angle):
     """Wrap to (-pi, pi]; floats and arrays. An angle already inside is returned
-    unchanged, bit for bit (the subtraction from pi would cost it an ulp)."""
+    unchanged, bit for bit (the subtraction from pi would cost it an ulp). The one wrap of
+    graphs/: a Python float takes a scalar path (GTSAM factor callbacks call it per
+    factor), equal to the array path bit for bit."""
+    if type(angle) is float:
+        if -math.pi < angle <= math.pi:
+            return angle
+        return math.pi - (math.pi - angle) % (2.0 * math.pi)
     a = np.asarray(angle, dtype=float)
     w = np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
     return float(w) if w.ndim == 0 else w

@@ -85,3 +85,14 @@ def test_motion_noise_rejects_bad_bounds():
 def test_check_point_rejects(bad):
     with pytest.raises(InputError):
         M.check_point(bad, "p")
+
+
+def test_wrap_angle_scalar_path_equals_the_array_path_bit_for_bit():
+    """The one wrap of graphs/: a Python float (the factor callbacks' path) and an array
+    give the same bits, inside (-pi, pi] and outside it, ends included."""
+    rng = np.random.default_rng(11)
+    a = np.r_[rng.uniform(-60.0, 60.0, 20_000), math.pi, -math.pi, 3 * math.pi, -3 * math.pi, 0.0, -0.0, 1e-300]
+    arr = M.wrap_angle(a)
+    scalar = np.array([M.wrap_angle(float(x)) for x in a])
+    assert np.array_equal(arr.view(np.int64), scalar.view(np.int64))
+    assert arr.min() > -math.pi and arr.max() <= math.pi
