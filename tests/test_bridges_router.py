@@ -99,7 +99,9 @@ def test_mavproxy_sees_vehicle_heartbeat(zenoh_session, tmp_path):
             # MAVProxy's own heartbeat (system 255) came back through the router to the vehicle
             assert wait_until(lambda: any(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 255
                                           for m in list(vehicle.received)), 10.0)
-            assert router.stats["to_endpoint"] > 0 and router.stats["from_endpoint"] > 0
+            # counted just after each frame is published (the vehicle may see it first)
+            assert wait_until(lambda: router.stats["to_endpoint"] > 0 and router.stats["from_endpoint"] > 0, 5.0), \
+                router.stats
             # MAVProxy's telemetry log holds the vehicle's heartbeats
             hb = wait_until(lambda: _tlog_heartbeat(tlog, 1), 10.0, 0.1)
             assert hb is not None and hb.type == 10 and hb.custom_mode == 15
