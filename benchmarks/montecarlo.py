@@ -60,7 +60,7 @@ def main() -> None:
         print(f"{name:<22}{one[name]:>15.2f}{two[name]:>16.2f}{two[name] / one[name]:>8.2f}")
     print(f"{'all (harmonic)':<22}{tot1:>15.2f}{tot2:>16.2f}{tot2 / tot1:>8.2f}")
     full = 200 * len(STRATEGIES) / tot2 * (120 / args.steps)
-    print(f"full default comparison (12 x 200 runs x 120 steps) at the 2-core rate: ~{full:.0f} s")
+    print(f"full default comparison ({len(STRATEGIES)} x 200 runs x 120 steps) at the 2-core rate, estimated: ~{full:.0f} s")
     print(json.dumps({"runs_per_s_1": {k: round(v, 3) for k, v in one.items()},
                       "runs_per_s_2": {k: round(v, 3) for k, v in two.items()},
                       "total_runs_per_s_1": round(tot1, 3), "total_runs_per_s_2": round(tot2, 3),

@@ -7,10 +7,14 @@ marginal + planning over 360 candidates (the service's work per bearing). One
 :class:`GraphEstimator` per size is grown to that many steps on the paper-2016 scenario
 (circle at ~1 m), then all sizes take ``--timed`` steps in turn, so machine load hits
 them alike. The same step at 1000 is also done the batch way: a Levenberg-Marquardt
-solve of the whole graph (warm-started at the previous solution) and ``gtsam.Marginals``.
+solve of the whole graph (warm-started at the previous solution) and ``gtsam.Marginals``,
+with GTSAM's native factors (``BetweenFactorPose2`` odometry, ``BearingFactor2D``
+bearings in the body frame): a fair batch, all C++. The batch with the project's Python
+factors (world-frame azimuth, world-frame odometry) is timed beside it for reference.
 
 Last line: ``{"step_ms": {"100": ..., "1000": ..., "10000": ...},
-"growth_10000_vs_100": ..., "batch_vs_incremental_at_1000": ...}``.
+"growth_10000_vs_100": ..., "batch_vs_incremental_at_1000": ... (native batch),
+"python_batch_vs_incremental_at_1000": ...}``.
 """
 
 from __future__ import annotations
@@ -24,8 +28,9 @@ import time
 import gtsam
 import numpy as np
 
+from robustloc.graphs.archive import floored_step_covariance
 from robustloc.graphs.estimator import SOURCE_KEY, EstimatorConfig, GraphEstimator, pose_key
-from robustloc.graphs.factors import azimuth_factor, odometry_factor
+from robustloc.graphs.factors import azimuth_factor, body_bearing_factor, odometry_factor
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import MotionNoise, azimuth, motion_step, wrap_angle
 from robustloc.graphs.planner import PlannerState, plan_heading
@@ -78,11 +83,8 @@ class Step:
         return plan_heading(state, self.criterion, candidates=360, guard=TrapGuard()).heading
 
 
-def batch_step(s: Step) -> float:
-    """The same step the batch way: rebuild the whole graph, LM from the last solution,
-    then gtsam.Marginals for the (pose, source) joint marginal, then plan."""
-    d, a, z = s.move()
-    t0 = time.perf_counter()
+def _python_graph(s: Step) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The whole graph with the project's factors (as the incremental estimator has it)."""
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     graph.add(gtsam.PriorFactorPose2(pose_key(1, 0), gtsam.Pose2(0, 0, 0),
@@ -95,6 +97,40 @@ def batch_step(s: Step) -> float:
         pose = np.r_[pose[:2] + dk, ak]
         values.insert(pose_key(1, k), gtsam.Pose2(*pose))
         graph.add(azimuth_factor(pose_key(1, k), SOURCE_KEY, zk, SIGMA))
+    return graph, values
+
+
+def _native_graph(s: Step) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The same graph with GTSAM's native factors: ``BetweenFactorPose2`` for each step
+    (the commanded displacement in the previous pose's frame; sigmas from the step's
+    world-frame covariance, floored as the project's odometry factor) and
+    ``BearingFactor2D`` (the world azimuth minus the commanded heading)."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    graph.add(gtsam.PriorFactorPose2(pose_key(1, 0), gtsam.Pose2(0, 0, 0),
+                                     gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-6, 1e-6, math.radians(1)]))))
+    prev = gtsam.Pose2(0.0, 0.0, 0.0)
+    values.insert(pose_key(1, 0), prev)
+    bearing_noise = gtsam.noiseModel.Isotropic.Sigma(1, SIGMA)
+    graph.add(body_bearing_factor(pose_key(1, 0), SOURCE_KEY, s.first_bearing, SIGMA, bearing_noise))
+    for k, (dk, ak, zk) in enumerate(s.log, start=1):
+        cur = gtsam.Pose2(prev.x() + dk[0], prev.y() + dk[1], ak)
+        q = floored_step_covariance(s.motion, dk)
+        sig = np.r_[np.sqrt(np.max(np.diag(q))) * np.ones(2), max(s.motion.heading_std, 1e-6)]
+        graph.add(gtsam.BetweenFactorPose2(pose_key(1, k - 1), pose_key(1, k), prev.between(cur),
+                                           gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        values.insert(pose_key(1, k), cur)
+        graph.add(body_bearing_factor(pose_key(1, k), SOURCE_KEY, wrap_angle(zk - ak), SIGMA, bearing_noise))
+        prev = cur
+    return graph, values
+
+
+def batch_step(s: Step, native: bool = True) -> float:
+    """The same step the batch way: rebuild the whole graph, LM from the last solution,
+    then gtsam.Marginals for the (pose, source) joint marginal, then plan."""
+    d, a, z = s.move()
+    t0 = time.perf_counter()
+    graph, values = (_native_graph if native else _python_graph)(s)
     values.insert(SOURCE_KEY, np.asarray(s.snap.source))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(5)
@@ -138,28 +174,32 @@ def main() -> None:
     # batch at 1000, interleaved with incremental steps at 1000 on the same machine state
     ref = 1000
     b = Step(seed=ref, criterion=args.criterion)
-    for _ in range(ref):
-        b.step(plan=False)
+    bp = Step(seed=ref + 2, criterion=args.criterion)
     inc = Step(seed=ref + 1, criterion=args.criterion)
-    for _ in range(ref):
-        inc.step(plan=False)
-    batch_t, inc_t = [], []
+    for s in (b, bp, inc):
+        for _ in range(ref):
+            s.step(plan=False)
+    batch_t, python_t, inc_t = [], [], []
     for _ in range(args.batch_steps):
-        batch_t.append(batch_step(b))
+        batch_t.append(batch_step(b, native=True))
+        python_t.append(batch_step(bp, native=False))
         inc_t.append(inc.step())
     batch_ms, inc_ms = 1e3 * float(np.median(batch_t)), 1e3 * float(np.median(inc_t))
+    python_ms = 1e3 * float(np.median(python_t))
     print(f"machine: {platform.machine()} python {platform.python_version()}; criterion {args.criterion}, "
           f"360 candidates; {args.timed} interleaved steps per size")
     print(f"{'graph steps':>12} {'step ms (p50)':>14} {'p90':>8}")
     for n in sizes:
         print(f"{n:>12} {med[n]:>14.3f} {1e3 * np.percentile(times[n], 90):>8.3f}")
-    print(f"at {ref}: incremental {inc_ms:.3f} ms, batch LM + Marginals {batch_ms:.1f} ms "
-          f"({args.batch_steps} steps each, interleaved)")
+    print(f"at {ref}: incremental {inc_ms:.3f} ms, batch LM + Marginals {batch_ms:.1f} ms with native factors, "
+          f"{python_ms:.1f} ms with the project's ({args.batch_steps} steps each, interleaved)")
     hi, lo = sizes[-1], sizes[0]
     print(json.dumps({"step_ms": {str(n): round(med[n], 4) for n in sizes},
                       f"growth_{hi}_vs_{lo}": round(med[hi] / med[lo], 3),
                       f"batch_vs_incremental_at_{ref}": round(batch_ms / inc_ms, 1),
-                      "batch_ms_at_1000": round(batch_ms, 2), "criterion": args.criterion}))
+                      f"python_batch_vs_incremental_at_{ref}": round(python_ms / inc_ms, 1),
+                      "batch_ms_at_1000": round(batch_ms, 2), "python_batch_ms_at_1000": round(python_ms, 2),
+                      "criterion": args.criterion}))
 
 
 if __name__ == "__main__":
