@@ -75,6 +75,11 @@ class VisionBridge:
         self.vehicle = keys.check_vehicle(vehicle)
         #: HMAC of each bearing published (a service with ``bearing_key`` refuses unsigned ones)
         self.bearing_keys = bearing_keys
+        if bearing_keys is not None:
+            try:
+                bearing_keys.sign(self.vehicle, b"")
+            except KeyError:
+                raise InputError(f"the bearing keys {bearing_keys!r} hold no key for vehicle {self.vehicle}") from None
         self.prefix = keys.check_prefix(prefix)
         self.settings = settings or VisionSettings()
         self.camera_key = keys.camera(prefix, vehicle)

@@ -282,6 +282,15 @@ class BearingArchive:
     def __len__(self) -> int:
         return 0 if self.rows is None else len(self.rows)
 
+    @property
+    def frame(self) -> _Frame | None:
+        """The frame of the factor built last (None before the first build)."""
+        return self._frame
+
+    @frame.setter
+    def frame(self, value: _Frame | None) -> None:
+        self._frame = value
+
     def add(self, walk: RandomWalk, pose_index: int, azimuth: float, sigma: float) -> None:
         dr, cov = walk.dr[pose_index], walk.cum[pose_index]
         row = (float(pose_index), float(azimuth), float(sigma), dr[0], dr[1], cov[0], cov[1], cov[3])

@@ -22,10 +22,12 @@ Observability: the source variable enters the graph only once the bearings const
 (bearings from distinct positions with enough angular spread, then the source-only
 maximum likelihood from range hypotheses, :func:`robustloc.graphs.batch.solve_source`,
 whose range is bounded: its std/range below ``entry_rel_range_std`` and its range profile
-rising by ``ENTRY_CHI2`` at (1 +- 2 entry_rel_range_std) times that range). The source
-is initialised there, not at the pseudo-linear estimate (biased short for a far source).
-Until then the snapshot carries the pseudo-linear estimate, ``observable=False`` and the
-entry test's reason.
+rising by ``ENTRY_CHI2`` at (1 + 2 entry_rel_range_std) and 1 / (1 + 2 entry_rel_range_std)
+times that range, x2 and x0.5 by default). The source is initialised there, not at the
+pseudo-linear estimate (biased short for a far source). Until then the snapshot carries
+that maximum likelihood once its profile rises by ``REPORT_CHI2`` (1 sigma) on both
+sides, else the pseudo-linear estimate, with ``observable=False`` and the entry test's
+reason.
 Bearings carry a robust loss (``EstimatorConfig.robust_loss``); a gate on the predicted
 residual keeps outliers out of the graph (``GraphEstimator.outliers``) while they stay in
 ``bearings``; a periodic re-solve rebuilds the smoother if its solution is stuck away
@@ -121,12 +123,13 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
     ``IncrementalFixedLagSmoother``; the source is re-stamped every update so it never
     leaves. Before a pose leaves the window its bearing factors are *archived*: removed
     from the window and kept as rows of the vehicle's :class:`BearingArchive`, one
-    Gaussian factor on (source, the vehicle's oldest window pose) rebuilt at the current
-    estimate every update; it keeps the correlation the random walk of the positions
-    creates between archived bearings and the window (see :mod:`robustloc.graphs.archive`).
+    Gaussian factor on (source, the vehicle's oldest window pose), rebuilt when that
+    anchor moves or the estimate leaves its linearisation point and otherwise kept (new
+    rows folded in); it keeps the correlation the random walk of the positions creates
+    between archived bearings and the window (see :mod:`robustloc.graphs.archive`).
     The marginalised poses then carry only odometry (linear in the translations), so
     marginalisation bakes in no stale linearisation of the bearings. Per-update cost: the
-    window's, plus O(K) vectorised numpy for the archive factor.
+    window's, plus O(new rows) for the archive, O(K) once a step when the anchor moves.
     """
 
     name = "graph"

@@ -26,8 +26,9 @@ from robustloc.graphs.records import BearingRecord
 
 log = logging.getLogger(__name__)
 
-#: the source enters when the range profile's chi^2 rises by this much at
-#: (1 +- entry_rel_range_std) times the maximum-likelihood range (about 2 sigma each side)
+#: the source enters when the range profile's chi^2 rises by this much at (1 + 2 r) and
+#: 1 / (1 + 2 r) times the maximum-likelihood range, r = entry_rel_range_std (x2 and x0.5
+#: by default; about 2 sigma each side)
 ENTRY_CHI2 = 4.0
 #: before entry, the maximum likelihood is the estimate reported (and planned on) once the
 #: same profile rises by this much (1 sigma each side); below, the pseudo-linear estimate
@@ -243,6 +244,7 @@ class GraphEstimatorRecovery:
                 graph.add(self._bearing_factor(rec))
                 tags.append(("bearing", rec))
         s0 = np.asarray(source, dtype=float)
+        frames = {v: arc.frame for v, arc in self._archives.items()}   # restored if GTSAM refuses
         for v, f in self._archive_factors(s0, values, force=True):
             graph.add(f)
             tags.append(("chunk", v))
@@ -250,6 +252,8 @@ class GraphEstimatorRecovery:
             smoother.update(graph, values, stamps)
             indices = list(smoother.getISAM2Result().getNewFactorsIndices())
         except RuntimeError as exc:
+            for v, fr in frames.items():
+                self._archives[v].frame = fr
             log.warning("rebuild at the re-solved source failed (%s); keeping the incremental solution",
                         str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
             return

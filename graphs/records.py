@@ -81,8 +81,8 @@ class EstimatorConfig:
                 raise InputError(f"EstimatorConfig.{name} must be a finite positive number, got {v!r}")
         if self.heading_std is not None and not (math.isfinite(self.heading_std) and self.heading_std > 0):
             raise InputError(f"EstimatorConfig.heading_std must be positive, got {self.heading_std!r}")
-        if not (isinstance(self.lag, int) and self.lag >= 2):
-            raise InputError(f"EstimatorConfig.lag must be an integer >= 2, got {self.lag!r}")
+        if not (isinstance(self.lag, int) and self.lag >= 3):
+            raise InputError(f"EstimatorConfig.lag must be an integer >= 3 (with 2 a vehicle standing still would lose its latest pose), got {self.lag!r}")
         if not (math.isfinite(self.source_prior_scale) and self.source_prior_scale >= 0):
             raise InputError(f"EstimatorConfig.source_prior_scale must be >= 0, got {self.source_prior_scale!r}")
         if self.optimizer not in ("gauss-newton", "dogleg"):

@@ -200,7 +200,7 @@ def _validate(c: ServiceConfig) -> None:
         raise ConfigError(f"on_complete must be one of {', '.join(ON_COMPLETE)}, got {c.on_complete!r}")
     if c.estimator not in ESTIMATORS:
         raise ConfigError(f"estimator must be one of {ESTIMATORS}, got {c.estimator!r}")
-    positive_int = {"candidates": (8, MAX_CANDIDATES), "lag": (2, 100_000)}
+    positive_int = {"candidates": (8, MAX_CANDIDATES), "lag": (3, 100_000)}
     for name, (lo, hi) in positive_int.items():
         v = getattr(c, name)
         if not lo <= v <= hi:

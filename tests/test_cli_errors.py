@@ -45,6 +45,8 @@ UNKNOWN_JSON5 = '{ mode: "peer", bogus: 3 }\n'
     (["serve", "--zenoh-config", "{tmp}/unknown.json5", "--journal", "{tmp}/j.db"], "unknown field `bogus`"),
     (["serve", "--config", "{tmp}/typo.toml", "--journal", "{tmp}/j.db"], "candiates"),
     (["serve", "--journal", "{tmp}/held.db", "--zenoh-listen", "tcp/127.0.0.1:{free_port}"], "in use by another"),
+    (["serve", "--tlog-dir", "{tmp}/afile/logs", "--journal", "{tmp}/j.db"], "tlog directory"),
+    (["serve", "--lag", "2", "--journal", "{tmp}/j.db"], "lag"),
     (["compare", "--strategies", "bogus", "--out", "{tmp}/out"], "unknown rule"),
 ])
 def test_bad_command_lines_are_one_line_errors_and_write_nothing(tmp_path, capsys, argv, says):
