@@ -40,6 +40,7 @@ from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.cli import add_common
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
+from robustloc.service.journal import check_creatable_dir
 from robustloc.sim.plots import map_axes
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
@@ -253,9 +254,7 @@ def run_demo(args: argparse.Namespace) -> int:
         raise ConfigError(f"--steps must be a positive integer, got {steps}")
     if args.seed < 0:
         raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir() or any(p.exists() and not p.is_dir() for p in out.parents):
-        raise ConfigError(f"--out {out}: a file is in the way of that folder")
+    out = check_creatable_dir(args.out, "--out folder")
     opts = DemoOptions(out=out, camera=args.camera, steps=steps, seed=args.seed,
                        scenario=args.scenario, criterion=args.criterion or "posterior-d",
                        candidates=args.candidates or 360, estimator=args.estimator or "graph",

@@ -44,7 +44,13 @@ from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config
 from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
-from robustloc.service.journal import Journal, JournalError, check_journal_path, check_single_writer
+from robustloc.service.journal import (
+    Journal,
+    JournalError,
+    check_creatable_dir,
+    check_journal_path,
+    check_single_writer,
+)
 from robustloc.service.vehicles import Link
 
 log = logging.getLogger(__name__)
@@ -106,16 +112,6 @@ class _ZenohOutputs:
         os.sched_yield()
 
 
-def _check_writable_dir(path: Path, what: str) -> None:
-    """ConfigError unless ``path`` is a writable directory or could be made as one (its
-    nearest existing ancestor is a writable directory); creates nothing."""
-    p = path
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    if not p.is_dir() or not os.access(p, os.W_OK | os.X_OK):
-        raise ConfigError(f"cannot create the {what} {path}: {p} is not a writable directory")
-
-
 class Service:
     """robustloc's daemon (see module docstring). ``session``: reuse an open Zenoh
     session (tests, the demo); otherwise one is opened from the config. ``tlog_dir``:
@@ -139,7 +135,7 @@ class Service:
         check_journal_path(config.journal)
         check_single_writer(config.journal)   # one writer: a second service fails here
         if self.tlog_dir is not None:
-            _check_writable_dir(self.tlog_dir, "tlog directory")
+            check_creatable_dir(self.tlog_dir, "tlog directory")
         self.journal: Journal | None = None   # made by start(), once the session is open
         self.session = session
         self.links: dict[int, MavlinkLink] = {}

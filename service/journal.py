@@ -377,6 +377,19 @@ def check_journal_path(path: str | Path) -> Path:
     return p
 
 
+def check_creatable_dir(path: str | Path, what: str) -> Path:
+    """``path`` as a Path if it is a writable directory or could be made as one (its
+    nearest existing ancestor is a writable directory); ConfigError naming ``what``
+    otherwise. Creates nothing: for output folders checked before anything is written."""
+    path = Path(path)
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir() or not os.access(p, os.W_OK | os.X_OK):
+        raise ConfigError(f"cannot create the {what} {path}: {p} is in the way (not a writable directory)")
+    return path
+
+
 def check_single_writer(path: str | Path) -> None:
     """Raise JournalError if another process holds the single-writer lock of the journal
     at ``path`` (see :func:`_lock_single_writer`); creates and writes nothing, so a
