@@ -277,19 +277,11 @@ class BearingArchive:
 
     def __init__(self) -> None:
         self.rows: Rows | None = None
-        self._frame: _Frame | None = None
+        #: the frame of the factor built last (None before the first build)
+        self.frame: _Frame | None = None
 
     def __len__(self) -> int:
         return 0 if self.rows is None else len(self.rows)
-
-    @property
-    def frame(self) -> _Frame | None:
-        """The frame of the factor built last (None before the first build)."""
-        return self._frame
-
-    @frame.setter
-    def frame(self, value: _Frame | None) -> None:
-        self._frame = value
 
     def add(self, walk: RandomWalk, pose_index: int, azimuth: float, sigma: float) -> None:
         dr, cov = walk.dr[pose_index], walk.cum[pose_index]
@@ -318,9 +310,9 @@ class BearingArchive:
         closed form (Schur complement), which keeps the correlation of archived bearings
         through the walk up to the keyframe spacing. A row on a pose after the anchor uses
         ``u_A - DR_A`` and the variance ``S_k - S_A``."""
-        fr = self._frame
+        fr = self.frame
         if force or fr is None or not fr.holds(anchor, anchor_pose, source, source_cov, loss, k):
-            fr = self._frame = _Frame(walk, anchor, anchor_pose, source, loss, k)
+            fr = self.frame = _Frame(walk, anchor, anchor_pose, source, loss, k)
         elif fr.n == len(self):
             return None
         fr.fold(self.rows.array[fr.n:])
@@ -329,8 +321,8 @@ class BearingArchive:
     def rows_at_frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(positions (K, 2), world azimuths (K,), effective sigmas (K,)) of every row at
         the last build's frame (empty before the first build)."""
-        if self._frame is None or not len(self):
+        if self.frame is None or not len(self):
             return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
         a = self.rows.array
-        _j, _e, u, sig = self._frame.terms(a, jacobian=False)
+        _j, _e, u, sig = self.frame.terms(a, jacobian=False)
         return u, a[:, 1].copy(), sig

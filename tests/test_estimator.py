@@ -351,7 +351,7 @@ def test_archive_frame_moves_with_the_anchor_and_the_estimate():
     arc.factor(walk, 30, pose, src, E.SOURCE_KEY, key, source_cov=cov, force=True)
     assert arc.factor(walk, 30, pose, src + [0.004, 0.0], E.SOURCE_KEY, key, source_cov=cov, force=False) is None
     moved = arc.factor(walk, 30, pose, src + [0.006, 0.0], E.SOURCE_KEY, key, source_cov=cov, force=False)
-    assert moved is not None and np.allclose(arc._frame.src, src + [0.006, 0.0])
+    assert moved is not None and np.allclose(arc.frame.src, src + [0.006, 0.0])
     anchor = arc.factor(walk, 31, pose, src + [0.006, 0.0], E.SOURCE_KEY, E.pose_key(1, 31), source_cov=cov,
                         force=False)
     assert anchor is not None and anchor.keys()[1] == E.pose_key(1, 31)
