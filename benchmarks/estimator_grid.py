@@ -27,6 +27,9 @@ covariance can do on those data).
 ``--steps N`` truncates every case at step N (the batch then gives the floor at that
 checkpoint).
 
+``per_pose`` bearings are taken at every pose after the start (``stream-10*``: a streaming
+sensor, whose bearings of one pose share that pose's error).
+
 Distances: ``distance`` scales the paper's source range (100 step lengths); a far case
 keeps its angular sweep by scaling the step by sqrt(distance) and the number of steps by
 sqrt(distance) (``far-5x-paper`` keeps the paper's step and 120 steps: the users' case).
@@ -67,6 +70,7 @@ class Case:
     outlier_rate: float = 0.0      # gross outliers, uniform on the circle
     odometry_scale: float = 1.0    # motion-noise bounds, x the paper's
     direction: float = 90.0        # deg, source azimuth from the start
+    per_pose: int = 1              # bearings at each pose (a streaming sensor: several)
 
     @property
     def r(self) -> float:
@@ -107,6 +111,8 @@ CASES = {c.name: c for c in [
     Case("odometry-50x-far-5x", odometry_scale=50.0, distance=5.0),
     Case("odometry-100x-noise-3x", odometry_scale=100.0, noise_scale=3.0),
     Case("near-0.3x", distance=0.3),
+    Case("stream-10", per_pose=10),
+    Case("stream-10-odometry-50x", per_pose=10, odometry_scale=50.0),
 ]}
 
 
@@ -144,7 +150,8 @@ def simulate(case: Case, seed: int, config: EstimatorConfig | None = None, path:
         u = u + rt * np.array([math.cos(at), math.sin(at)])
         truth.append(np.r_[u, at])
         est.add_odometry(1, r * np.array([math.cos(alpha), math.sin(alpha)]), alpha)
-        est.add_bearing(1, wrap_angle(azimuth(src, u) + bearing_error(case, rng_b)))
+        for _ in range(case.per_pose):
+            est.add_bearing(1, wrap_angle(azimuth(src, u) + bearing_error(case, rng_b)))
         t0 = time.perf_counter()
         snap = est.update()
         ms.append(1e3 * (time.perf_counter() - t0))
@@ -155,9 +162,11 @@ def simulate(case: Case, seed: int, config: EstimatorConfig | None = None, path:
            "entered": bool(snap.observable), "resolves": int(getattr(est, "resolves", 0)),
            "outliers": int(getattr(est, "outliers", 0))}
     known = np.zeros((2, 2))
-    for p in truth:
+    for p in truth[1:]:
         g = azimuth_gradient(src, p[:2])
-        known += np.outer(g, g) / case.sigma**2
+        known += case.per_pose * np.outer(g, g) / case.sigma**2
+    g = azimuth_gradient(src, truth[0][:2])
+    known += np.outer(g, g) / case.sigma**2          # one bearing at the start
     out["crlb_known"] = float(np.trace(np.linalg.inv(known)))
     try:
         out["crlb"] = float(np.trace(marginal_at(est, src, {1: np.array(truth)})))

@@ -35,9 +35,13 @@ import numpy as np
 from robustloc.graphs.factors import ODOMETRY_STD_FLOOR, robust_weight
 from robustloc.graphs.models import wrap_angle
 
-#: interior keyframes the archive's random-walk bridge is cut at (quantiles of the walk
-#: variance); the correlation left out is that within one segment
+#: fewest and most interior keyframes the archive's random-walk bridge is cut at; the
+#: correlation left out is that within one segment (:func:`keyframes`)
 KEYFRAMES = 7
+MAX_KEYFRAMES = 40
+#: the bound on a segment's left-out correlation: its walk variance across the line of
+#: sight (rad^2) times its bearings' information (rad^-2), over 4
+SEGMENT_COUPLING = 0.05
 
 #: growth of the append-only arrays when full (amortised O(1) appends; at most a quarter
 #: of the memory is slack, not the half to all of it that doubling leaves)
@@ -83,6 +87,46 @@ def floored_step_covariance(motion, d) -> np.ndarray:
     return q
 
 
+def keyframes(walk: "RandomWalk", anchor: int, source, rows: np.ndarray | None) -> np.ndarray:
+    """Interior keyframes (sorted pose indices in (0, anchor)) of the archive's bridge.
+
+    A segment's rows share the part of their position errors that the keyframes do not
+    carry, which the archive treats as independent between poses: the information it
+    overstates is about ``G W / 4``, with ``G`` the walk's variance across the line of
+    sight accumulated over the segment (rad^2, ``g^T Q g`` per step) and ``W`` the
+    segment's bearing information (``sum 1 / sigma^2``). With ``Psi = G / a + a W``
+    (cumulative, ``a = sqrt(G_total / W_total)``), ``sqrt(G W) <= dPsi / 2`` on any
+    segment, so cuts at equal quantiles of ``Psi`` bound every segment's ``G W / 4`` by
+    ``SEGMENT_COUPLING`` with ``sqrt(G_total W_total / (4 SEGMENT_COUPLING))`` segments,
+    between ``KEYFRAMES`` and ``MAX_KEYFRAMES`` interior cuts."""
+    if anchor < 2:
+        return np.zeros(0, dtype=int)
+    dr = walk.dr.array[:anchor + 1]
+    dcum = np.diff(walk.cum.array[:anchor + 1], axis=0)            # Q of each step (rows of 4)
+    d = np.asarray(source, dtype=float) - dr[1:]
+    rho2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
+    gq = (dcum[:, 0] * d[:, 1] ** 2 - 2.0 * dcum[:, 1] * d[:, 0] * d[:, 1] + dcum[:, 3] * d[:, 0] ** 2) / rho2**2
+    g_cum = np.r_[0.0, np.cumsum(np.maximum(gq, 0.0))]
+    w_pose = np.zeros(anchor + 1)
+    if rows is not None and len(rows):
+        p = rows[:, 0].astype(np.int64)
+        keep = p <= anchor
+        np.add.at(w_pose, p[keep], 1.0 / rows[keep, 2] ** 2)
+    w_cum = np.cumsum(w_pose)
+    g_tot, w_tot = g_cum[-1], w_cum[-1]
+    if g_tot > 0.0 and w_tot > 0.0:
+        a = math.sqrt(g_tot / w_tot)
+        psi = g_cum / a + a * w_cum
+        n = int(np.clip(math.ceil(math.sqrt(g_tot * w_tot / (4.0 * SEGMENT_COUPLING))) - 1, KEYFRAMES,
+                        MAX_KEYFRAMES))
+    else:
+        psi, n = g_cum + w_cum, KEYFRAMES
+    if not psi[-1] > psi[0]:
+        psi = np.arange(anchor + 1, dtype=float)
+    targets = psi[0] + (psi[-1] - psi[0]) * np.arange(1, n + 1) / (n + 1)
+    return np.clip(np.searchsorted(psi, targets), 1, max(anchor - 1, 1))
+
+
 class RandomWalk:
     """Dead reckoning ``DR_k`` and random-walk covariance ``S_k`` of one vehicle's
     positions (world frame), one row per pose, appended per odometry step (O(1))."""
@@ -106,6 +150,10 @@ class RandomWalk:
 #: of the bearing Jacobians is about sigma_bearing / (2 sqrt K) at K bearings)
 RELINEARIZE_MAHALANOBIS = 0.5
 RELINEARIZE_HEADING = 1e-2
+#: a new frame starts its bridge at the last frame's estimate unless that estimate is
+#: implausible under the bridge's prior (|eta|^2 above this many times its dimension,
+#: e.g. after a re-solve moved the source far): then at the conditional mean, zero
+BRIDGE_PLAUSIBLE = 9.0
 
 
 class _Frame:
@@ -114,7 +162,8 @@ class _Frame:
     bridge's elimination), so that rows archived later under the same frame are added in
     O(new rows)."""
 
-    def __init__(self, walk: RandomWalk, anchor: int, anchor_pose, source, loss: str, k: float) -> None:
+    def __init__(self, walk: RandomWalk, anchor: int, anchor_pose, source, loss: str, k: float,
+                 rows: np.ndarray | None = None, deviations=None) -> None:
         self.anchor, self.loss, self.k = anchor, loss, k
         self.src = np.asarray(source, dtype=float).copy()
         self.ua = np.asarray(anchor_pose, dtype=float).copy()
@@ -123,10 +172,7 @@ class _Frame:
         self.s_a_inv = np.linalg.inv(self.s_a)
         self.shift = self.ua[:2] - walk.dr[anchor]
         self.v = self.s_a_inv @ self.shift
-        # keyframes: the start, interior quantiles of tr(S), the anchor
-        tr_s = cum[:anchor + 1, 0] + cum[:anchor + 1, 3]
-        targets = tr_s[0] + (tr_s[-1] - tr_s[0]) * np.arange(1, KEYFRAMES + 1) / (KEYFRAMES + 1)
-        inner = np.clip(np.searchsorted(tr_s, targets), 1, max(anchor - 1, 1))   # sorted
+        inner = keyframes(walk, anchor, self.src, rows)
         self.inner = inner[np.r_[True, np.diff(inner) > 0] & (inner > 0) & (inner < anchor)]
         self.kf = np.r_[0, self.inner, anchor]
         self.nk = len(self.inner)
@@ -136,6 +182,23 @@ class _Frame:
         self.b = np.zeros(self.ncol)
         self.n = 0                                  # rows folded into h, b
         self._root: np.ndarray | None = None
+        # the bridge's linearisation point: zeta0 (keyframe deviations given the anchor,
+        # padded with the start's and the anchor's zeros) and its whitened eta0; from
+        # ``deviations`` (pose indices -> estimated u - DR), the last frame's estimate
+        self.zpad = np.zeros((self.nk + 2, 2))
+        self.eta0 = np.zeros(2 * self.nk)
+        if deviations is not None and self.nk:
+            zeta0 = deviations(self.inner) - (self.cum_kf[1:-1].reshape(-1, 2, 2) @ self.v)
+            root = self._bridge_root()[4:, 4:]
+            try:
+                eta0 = np.linalg.solve(root, zeta0.reshape(-1))
+            except np.linalg.LinAlgError:
+                eta0 = np.linalg.lstsq(root, zeta0.reshape(-1), rcond=None)[0]
+            if np.all(np.isfinite(eta0)) and float(eta0 @ eta0) <= BRIDGE_PLAUSIBLE * len(eta0):
+                self.eta0 = eta0
+                self.zpad[1:-1] = (self._root[4:, 4:] @ eta0).reshape(-1, 2)
+        #: per pose index: W = sum rho / sigma^2 and T = sum rho r / sigma^2 of its rows folded
+        self.w, self.t = np.zeros(0), np.zeros(0)
 
     def holds(self, anchor: int, anchor_pose, source, source_cov, loss: str, k: float) -> bool:
         """True when a build at (anchor, anchor_pose, source) may keep this frame."""
@@ -155,19 +218,17 @@ class _Frame:
         return True
 
     def terms(self, a: np.ndarray, jacobian: bool = True):
-        """Rows ``a`` (archive rows) at this frame: (jac (ncol, m) or None, whitened
-        residuals e (m,), positions (m, 2), effective sigmas (m,))."""
+        """Rows ``a`` (archive rows) at this frame: (jac (ncol, m) or None, residuals
+        r (m,) rad, positions (m, 2), shared variances c (m,) rad^2). ``jac`` is the
+        derivative of ``r`` (not whitened); ``c`` is the variance a row shares with every
+        other row on its pose (its position's residual given the anchor and keyframes,
+        ``g^T B g``, plus the heading's for a body-frame bearing); the row's own is
+        ``sigma^2``."""
         p = a[:, 0].astype(int)
-        z, sig0 = a[:, 1], a[:, 2]
+        z = a[:, 1]
         s00, s01, s11 = a[:, 5], a[:, 6], a[:, 7]
         before = p <= self.anchor
         shift, v, s_a = self.shift, self.v, self.s_a
-        ux = a[:, 3] + np.where(before, s00 * v[0] + s01 * v[1], shift[0])
-        uy = a[:, 4] + np.where(before, s01 * v[0] + s11 * v[1], shift[1])
-        dx, dy = self.src[0] - ux, self.src[1] - uy
-        rho2 = np.maximum(dx * dx + dy * dy, 1e-300)
-        gx, gy = -dy / rho2, dx / rho2
-        yx, yy = s00 * gx + s01 * gy, s01 * gx + s11 * gy                 # S_k g
         kf, nk, ckf = self.kf, self.nk, self.cum_kf
         seg = np.clip(np.searchsorted(kf, p, side="left"), 1, len(kf) - 1)   # row in (kf[n-1], kf[n]]
         lo, hi = ckf[seg - 1], ckf[seg]
@@ -176,65 +237,100 @@ class _Frame:
         d00, d01, d11 = hi[:, 0] - l00, hi[:, 1] - l01, hi[:, 3] - l11      # S_R - S_L
         det = np.maximum(d00 * d11 - d01 * d01, 1e-300)
         e00, e01, e11 = d11 / det, -d01 / det, d00 / det                      # (S_R - S_L)^-1
+        # M = (S_k - S_L)(S_R - S_L)^-1: a position between keyframes L and R deviates by
+        # (I - M) zeta_L + M zeta_R given them (zeta at the linearisation point zpad)
+        m00, m01 = q00 * e00 + q01 * e01, q00 * e01 + q01 * e11
+        m10, m11 = q01 * e00 + q11 * e01, q01 * e01 + q11 * e11
+        zl, zr = self.zpad[seg - 1], self.zpad[seg]
+        dzx, dzy = zr[:, 0] - zl[:, 0], zr[:, 1] - zl[:, 1]
+        ux = a[:, 3] + np.where(before, s00 * v[0] + s01 * v[1] + zl[:, 0] + m00 * dzx + m01 * dzy, shift[0])
+        uy = a[:, 4] + np.where(before, s01 * v[0] + s11 * v[1] + zl[:, 1] + m10 * dzx + m11 * dzy, shift[1])
+        dx, dy = self.src[0] - ux, self.src[1] - uy
+        rho2 = np.maximum(dx * dx + dy * dy, 1e-300)
+        gx, gy = -dy / rho2, dx / rho2
+        yx, yy = s00 * gx + s01 * gy, s01 * gx + s11 * gy                 # S_k g
         wx, wy = q00 * gx + q01 * gy, q01 * gx + q11 * gy                   # (S_k - S_L) g
         resid = gx * wx + gy * wy - (e00 * wx * wx + 2.0 * e01 * wx * wy + e11 * wy * wy)
         gag = s_a[0, 0] * gx * gx + 2.0 * s_a[0, 1] * gx * gy + s_a[1, 1] * gy * gy
-        var = np.maximum(np.where(before, resid, gx * yx + gy * yy - gag), 0.0)
-        sig = np.sqrt(sig0 * sig0 + var)
-        e = np.arctan2(dy, dx) - z
-        e = wrap_angle(e) / sig
+        c = np.maximum(np.where(before, resid, gx * yx + gy * yy - gag), 0.0) + a[:, 8]
+        r = wrap_angle(np.arctan2(dy, dx) - z)
         positions = np.stack([ux, uy], axis=1)
         if not jacobian:
-            return None, e, positions, sig
+            return None, r, positions, c
         i00, i01, i11 = self.s_a_inv[0, 0], self.s_a_inv[0, 1], self.s_a_inv[1, 1]
         jux = np.where(before, -(i00 * yx + i01 * yy), -gx)                # d e / d u_A (world)
         juy = np.where(before, -(i01 * yx + i11 * yy), -gy)
-        c, s = math.cos(self.ua[2]), math.sin(self.ua[2])
+        ct, st = math.cos(self.ua[2]), math.sin(self.ua[2])
         jac = np.zeros((self.ncol, len(z)))
-        jac[0], jac[1] = gx / sig, gy / sig
-        jac[2] = (jux * c + juy * s) / sig                                 # world -> body tangent: J R
-        jac[3] = (-jux * s + juy * c) / sig
+        jac[0], jac[1] = gx, gy
+        jac[2] = jux * ct + juy * st                                       # world -> body tangent: J R
+        jac[3] = -jux * st + juy * ct
         if nk:
-            # M = (S_k - S_L)(S_R - S_L)^-1; the rows' dependence on the keyframes' bridge
-            m00, m01 = q00 * e00 + q01 * e01, q00 * e01 + q01 * e11
-            m10, m11 = q01 * e00 + q11 * e01, q01 * e01 + q11 * e11
+            # the rows' dependence on the keyframes' bridge
             mgx, mgy = m00 * gx + m10 * gy, m01 * gx + m11 * gy            # M^T g
             rows = np.arange(len(z))
             left = before & (seg - 1 >= 1)                                  # zeta of kf[n-1]
             right = before & (seg <= nk)                                    # zeta of kf[n]
             cl = 4 + 2 * (seg[left] - 2)
-            jac[cl, rows[left]] = -(gx - mgx)[left] / sig[left]
-            jac[cl + 1, rows[left]] = -(gy - mgy)[left] / sig[left]
+            jac[cl, rows[left]] = -(gx - mgx)[left]
+            jac[cl + 1, rows[left]] = -(gy - mgy)[left]
             cr = 4 + 2 * (seg[right] - 1)
-            jac[cr, rows[right]] = -mgx[right] / sig[right]
-            jac[cr + 1, rows[right]] = -mgy[right] / sig[right]
-        if self.loss != "none":
-            w = np.sqrt(robust_weight(e, self.loss, self.k))
-            e, jac = e * w, jac * w
-        return jac, e, positions, sig
+            jac[cr, rows[right]] = -mgx[right]
+            jac[cr + 1, rows[right]] = -mgy[right]
+        return jac, r, positions, c
 
     def fold(self, a: np.ndarray) -> None:
-        """Add rows ``a`` to the normal equations."""
-        jac, e, _u, _s = self.terms(a)
-        self.h += jac @ jac.T
-        self.b += jac @ e
+        """Add rows ``a`` to the normal equations, pose by pose.
+
+        The rows of one pose have one Jacobian ``J`` (same position, same source) and
+        share the variance ``c``; with their own variances ``sigma_i^2 / rho_i`` (``rho``
+        the robust weight at the row's marginal scale) their covariance is
+        ``D + c 1 1^T``, whose information is exactly ``W / (1 + c W)`` along ``J`` with
+        ``W = sum rho_i / sigma_i^2``, and whose mean is the ``rho_i / sigma_i^2``-weighted
+        one (Sherman-Morrison). So a pose contributes ``J J^T W / (1 + c W)`` and
+        ``J T / (1 + c W)``, ``T = sum rho_i r_i / sigma_i^2``; the per-pose sums are kept,
+        and a pose that gains rows later has its contribution replaced (O(new rows))."""
+        jac, r, _u, c = self.terms(a)
+        sig0 = a[:, 2]
+        rho = np.ones(len(r)) if self.loss == "none" else \
+            robust_weight(r / np.sqrt(sig0 * sig0 + c), self.loss, self.k)
+        wi = rho / (sig0 * sig0)
+        poses, first, inv = np.unique(a[:, 0].astype(np.int64), return_index=True, return_inverse=True)
+        dw, dt = np.bincount(inv, wi), np.bincount(inv, wi * r)
+        if len(self.w) <= poses[-1]:
+            size = int(poses[-1]) + 1 + max(16, int(GROWTH * len(self.w)))
+            self.w, self.t = (np.r_[x, np.zeros(size - len(x))] for x in (self.w, self.t))
+        w_old, t_old = self.w[poses], self.t[poses]
+        w_new, t_new = w_old + dw, t_old + dt
+        cp = c[first]
+        alpha = w_new / (1.0 + cp * w_new) - w_old / (1.0 + cp * w_old)
+        beta = t_new / (1.0 + cp * w_new) - t_old / (1.0 + cp * w_old)
+        jp = jac[:, first]
+        self.h += (jp * alpha) @ jp.T
+        self.b += jp @ beta
+        self.w[poses], self.t[poses] = w_new, t_new
         self.n += len(a)
 
     def _bridge_root(self) -> np.ndarray:
         """``T`` with ``T[4:, 4:] = L``, ``L L^T`` the bridge of the keyframes given the
-        anchor (``zeta = L eta``, ``eta ~ N(0, I)``); computed once a frame."""
+        anchor (``zeta = L eta``, ``eta ~ N(0, I)``; ``L`` lower triangular, Cholesky);
+        computed once a frame."""
         if self._root is None:
             nk = self.nk
             sk = self.cum_kf[1:-1].reshape(-1, 2, 2)
-            bridge = np.zeros((2 * nk, 2 * nk))
-            for i in range(nk):
-                for j in range(i, nk):
-                    blk = sk[i] - sk[i] @ self.s_a_inv @ sk[j]
-                    bridge[2 * i:2 * i + 2, 2 * j:2 * j + 2] = blk
-                    bridge[2 * j:2 * j + 2, 2 * i:2 * i + 2] = blk.T
-            lam_b, vec_b = np.linalg.eigh(0.5 * (bridge + bridge.T))
+            # cov(zeta_i, zeta_j) = S_min(i,j) - S_i S_A^-1 S_j (S grows with the index)
+            low = np.minimum.outer(np.arange(nk), np.arange(nk))
+            bridge = sk[low] - np.einsum("iab,jbc->ijac", sk @ self.s_a_inv, sk)
+            bridge = bridge.transpose(0, 2, 1, 3).reshape(2 * nk, 2 * nk)
+            bridge = 0.5 * (bridge + bridge.T)
+            jitter = 1e-12 * max(float(np.max(np.diag(bridge))), 1e-300)
+            try:
+                root = np.linalg.cholesky(bridge + jitter * np.eye(2 * nk))
+            except np.linalg.LinAlgError:
+                lam, vec = np.linalg.eigh(bridge)
+                root = vec * np.sqrt(np.maximum(lam, 0.0))
             self._root = np.eye(self.ncol)
-            self._root[4:, 4:] = vec_b * np.sqrt(np.maximum(lam_b, 0.0))
+            self._root[4:, 4:] = root
         return self._root
 
     def factor(self, source_key: int, anchor_key: int) -> gtsam.LinearContainerFactor:
@@ -244,7 +340,8 @@ class _Frame:
             t = self._bridge_root()
             h = t.T @ h @ t
             b = t.T @ b
-            h[4:, 4:] += np.eye(2 * nk)
+            h[4:, 4:] += np.eye(2 * nk)            # the bridge's prior |eta|^2, at eta0
+            b[4:] += self.eta0
             hx = np.linalg.solve(h[4:, 4:], np.c_[h[4:, :4], b[4:]])
             b = b[:4] - h[:4, 4:] @ hx[:, 4]
             h = h[:4, :4] - h[:4, 4:] @ hx[:, :4]
@@ -263,11 +360,46 @@ class _Frame:
         lin.insert(anchor_key, gtsam.Pose2(*self.ua))
         return gtsam.LinearContainerFactor(jf, lin)
 
+    def deviations(self, walk: RandomWalk, poses: np.ndarray, source, anchor_pose) -> np.ndarray:
+        """Estimated deviations ``u - DR`` (n, 2) of poses ``poses`` (indices <= the anchor)
+        at the estimate (``source``, ``anchor_pose``): the anchor's, carried by ``C_k``, plus
+        the bridge's conditional mean given the data (one Gauss-Newton step of the
+        keyframe deviations from this frame's linearisation point), interpolated."""
+        poses = np.asarray(poses, dtype=np.int64)
+        delta_a = np.asarray(anchor_pose, dtype=float)[:2] - walk.dr[self.anchor]
+        cum = walk.cum.array[poses]
+        out = (cum.reshape(-1, 2, 2) @ (self.s_a_inv @ delta_a))
+        nk = self.nk
+        if not nk:
+            return out
+        t = self._bridge_root()
+        h = t.T @ self.h @ t
+        b = t.T @ self.b
+        h[4:, 4:] += np.eye(2 * nk)
+        b[4:] += self.eta0
+        c, s = math.cos(self.ua[2]), math.sin(self.ua[2])
+        dw = np.asarray(anchor_pose, dtype=float)[:2] - self.ua[:2]
+        dx = np.r_[np.asarray(source, dtype=float) - self.src, c * dw[0] + s * dw[1], -s * dw[0] + c * dw[1]]
+        try:
+            deta = -np.linalg.solve(h[4:, 4:], h[4:, :4] @ dx + b[4:])
+        except np.linalg.LinAlgError:
+            return out
+        zpad = np.zeros((nk + 2, 2))
+        zpad[1:-1] = (t[4:, 4:] @ (self.eta0 + deta)).reshape(-1, 2)
+        seg = np.clip(np.searchsorted(self.kf, poses, side="left"), 1, len(self.kf) - 1)
+        lo, hi = self.cum_kf[seg - 1].reshape(-1, 2, 2), self.cum_kf[seg].reshape(-1, 2, 2)
+        m = (cum.reshape(-1, 2, 2) - lo) @ np.linalg.pinv(hi - lo)
+        zl = zpad[seg - 1]
+        return out + zl + (m @ (zpad[seg] - zl)[:, :, None])[:, :, 0]
+
 
 class BearingArchive:
     """Archived bearings of one vehicle: rows (pose index, world azimuth rad, sigma rad,
-    DR_x, DR_y, S_xx, S_xy, S_yy) -- the pose's dead reckoning and walk covariance are
-    copied in at archiving, so a factor build touches only these rows.
+    DR_x, DR_y, S_xx, S_xy, S_yy, shared heading variance rad^2) -- the pose's dead
+    reckoning and walk covariance are copied in at archiving, so a factor build touches
+    only these rows. The last column is the variance of the heading a body-frame bearing
+    was turned to the world frame with (zero for a world-frame one): shared by every
+    bearing of that pose, like its position's error (:meth:`_Frame.fold`).
 
     The factor is kept between updates while its frame holds (:meth:`_Frame.holds`: same
     anchor, linearisation point within half a standard deviation); rows archived
@@ -283,9 +415,14 @@ class BearingArchive:
     def __len__(self) -> int:
         return 0 if self.rows is None else len(self.rows)
 
-    def add(self, walk: RandomWalk, pose_index: int, azimuth: float, sigma: float) -> None:
+    def add(self, walk: RandomWalk, pose_index: int, azimuth: float, sigma: float,
+            heading_var: float = 0.0) -> None:
+        """Archive one bearing on ``pose_index``: world ``azimuth``, the sensor's own
+        ``sigma`` and the variance ``heading_var`` of the heading that turned it to the
+        world frame (shared with the pose's other body-frame bearings)."""
         dr, cov = walk.dr[pose_index], walk.cum[pose_index]
-        row = (float(pose_index), float(azimuth), float(sigma), dr[0], dr[1], cov[0], cov[1], cov[3])
+        row = (float(pose_index), float(azimuth), float(sigma), dr[0], dr[1], cov[0], cov[1], cov[3],
+               float(heading_var))
         if self.rows is None:
             self.rows = Rows(np.array(row))
         else:
@@ -293,7 +430,7 @@ class BearingArchive:
 
     def factor(self, walk: RandomWalk, anchor: int, anchor_pose, source, source_key: int, anchor_key: int,
                loss: str = "none", k: float = 3.0, source_cov=None,
-               force: bool = True) -> gtsam.LinearContainerFactor | None:
+               force: bool = True, poses=None) -> gtsam.LinearContainerFactor | None:
         """The archive as one Gaussian factor on (source, anchor pose), linearised at
         ``source`` (2,) and ``anchor_pose`` (x, y, theta); robust IRLS weights at that
         point; anchor columns in the Pose2 tangent (body frame). ``None`` when, with
@@ -312,17 +449,43 @@ class BearingArchive:
         ``u_A - DR_A`` and the variance ``S_k - S_A``."""
         fr = self.frame
         if force or fr is None or not fr.holds(anchor, anchor_pose, source, source_cov, loss, k):
-            fr = self.frame = _Frame(walk, anchor, anchor_pose, source, loss, k)
+            fr = self.frame = _Frame(walk, anchor, anchor_pose, source, loss, k, self.rows.array,
+                                     self._deviations(walk, source, poses))
         elif fr.n == len(self):
             return None
         fr.fold(self.rows.array[fr.n:])
         return fr.factor(source_key, anchor_key)
 
+    def _deviations(self, walk: RandomWalk, source, poses):
+        """``u - DR`` at pose indices, at the current estimate: up to the last frame's
+        anchor from that frame (:meth:`_Frame.deviations`), after it from ``poses`` (the
+        vehicle's pose estimates, (x, y, theta) by index); None without both."""
+        old = self.frame
+        if old is None or poses is None:
+            return None
+
+        def at(ks: np.ndarray) -> np.ndarray:
+            ks = np.asarray(ks, dtype=np.int64)
+            out = np.empty((len(ks), 2))
+            mine = ks <= old.anchor
+            if mine.any():
+                out[mine] = old.deviations(walk, ks[mine], source, poses[old.anchor])
+            for i in np.flatnonzero(~mine):
+                out[i] = np.asarray(poses[ks[i]], dtype=float)[:2] - walk.dr[int(ks[i])]
+            return out
+        return at
+
     def rows_at_frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(positions (K, 2), world azimuths (K,), effective sigmas (K,)) of every row at
-        the last build's frame (empty before the first build)."""
+        the last build's frame (empty before the first build). Treated as independent,
+        the rows carry the information of the archive's Gaussian model: a row of a pose
+        with ``W = sum 1 / sigma_j^2`` over its rows and shared variance ``c`` has the
+        sigma ``sigma_i sqrt(1 + c W)`` (``sqrt(sigma^2 + n c)`` for n equal rows)."""
         if self.frame is None or not len(self):
             return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
         a = self.rows.array
-        _j, _e, u, sig = self.frame.terms(a, jacobian=False)
-        return u, a[:, 1].copy(), sig
+        _j, _r, u, c = self.frame.terms(a, jacobian=False)
+        sig0 = a[:, 2]
+        _p, inv = np.unique(a[:, 0].astype(np.int64), return_inverse=True)
+        w = np.bincount(inv, 1.0 / (sig0 * sig0))[inv]
+        return u, a[:, 1].copy(), sig0 * np.sqrt(1.0 + c * w)

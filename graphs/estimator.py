@@ -56,9 +56,16 @@ import numpy as np
 from robustloc.errors import EstimationError, InputError, ObservabilityError
 from robustloc.graphs.archive import BearingArchive, RandomWalk, floored_step_covariance
 from robustloc.graphs.criteria import uncertainty_covariance
-from robustloc.graphs.factors import azimuth_factor, bearing_noise, body_bearing_factor, odometry_factor
+from robustloc.graphs.factors import (
+    azimuth_factor,
+    bearing_noise,
+    body_bearing_factor,
+    odometry_factor,
+    robust_weight,
+)
 from robustloc.graphs.graph_recovery import GraphEstimatorRecovery
 from robustloc.graphs.keys import SOURCE_KEY, describe_key, pose_key  # noqa: F401 (public here too)
+from robustloc.graphs.models import wrap_angle
 from robustloc.graphs.records import (  # noqa: F401  (the estimators' public records, importable from here)
     BearingLog,
     BearingRecord,
@@ -77,6 +84,62 @@ MAX_WINDOW_BEARINGS_PER_POSE = 4
 #: estimate is what is wrong: the estimator restarts from its records (re-entry, gate reset)
 LOCKOUT_WINDOW = 10
 LOCKOUT_REFUSED = 5
+
+
+class MergedBearings:
+    """The bearings of one window pose (one frame kind) past ``MAX_WINDOW_BEARINGS_PER_POSE``,
+    as one bearing factor on (that pose, the source).
+
+    Bearings on one pose have one measurement function, so their squared residuals sum to
+    ``W (h - z_bar)^2 + const`` with ``W = sum rho_i / sigma_i^2`` and ``z_bar`` the
+    weighted mean: one factor with the measurement ``z_bar`` and the sigma ``W^-1/2`` holds
+    exactly their information. The robust weights ``rho_i`` come from each bearing's
+    deviation from the pose's running mean (the window's bearings of the pose included),
+    which carries only sensor noise. Unlike archiving them (conditioned on the oldest
+    window pose, as if their pose's own error were independent of the window's factors on
+    the same pose), this keeps them on the pose they were taken from. O(1) a bearing; the
+    records are kept for the archive, which takes them when the pose leaves the window."""
+
+    __slots__ = ("ref", "ref_w", "w", "t", "recs", "index")
+
+    def __init__(self, ref: float, ref_w: float = 0.0) -> None:
+        self.ref = float(ref)          # the pose's window bearings' mean (rad), deviations from it
+        self.ref_w = float(ref_w)      # their sum 1 / sigma^2
+        self.w = 0.0                   # sum rho / sigma^2 of the merged bearings
+        self.t = 0.0                   # sum rho wrap(z - ref) / sigma^2
+        self.recs: list[BearingRecord] = []
+        self.index: int | None = None  # the factor's index in the smoother
+
+    @classmethod
+    def start(cls, window: list[BearingRecord], first: BearingRecord) -> "MergedBearings":
+        """A group on a pose whose window bearings (same frame) are ``window``."""
+        if not window:
+            return cls(first.azimuth)
+        ref, w = window[0].azimuth, 0.0
+        dev = 0.0
+        for r in window:
+            w += 1.0 / r.sigma**2
+            dev += wrap_angle(r.azimuth - ref) / r.sigma**2
+        return cls(wrap_angle(ref + dev / w), w)
+
+    def copy(self) -> "MergedBearings":
+        m = MergedBearings(self.ref, self.ref_w)
+        m.w, m.t, m.recs, m.index = self.w, self.t, list(self.recs), self.index
+        return m
+
+    def mean(self) -> float:
+        """The merged bearings' weighted mean (rad): the factor's measurement."""
+        return wrap_angle(self.ref + self.t / self.w)
+
+    def add(self, rec: BearingRecord, loss: str, k: float) -> None:
+        w_all = self.w + self.ref_w
+        rho = 1.0
+        if w_all > 0 and loss != "none":
+            dev = wrap_angle(rec.azimuth - self.ref) - self.t / w_all
+            rho = float(robust_weight(dev / rec.sigma, loss, k))
+        self.w += rho / rec.sigma**2
+        self.t += rho * wrap_angle(rec.azimuth - self.ref) / rec.sigma**2
+        self.recs.append(rec)
 
 
 class PseudoLinearEstimator(EstimatorBase):
@@ -145,6 +208,9 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         self._entered = False
         self._pose_tick: dict[int, float] = {}            # keys in the window -> insertion tick
         self._window: dict[int, list[tuple[BearingRecord, int]]] = {}  # pose key -> (rec, factor index)
+        #: pose key -> frame kind -> the pose's bearings past the per-pose cap, one factor
+        self._merged: dict[int, dict[str, MergedBearings]] = {}
+        self._merge_pending: list[BearingRecord] = []      # bearings for _merged at the next update
         self._walks: dict[int, RandomWalk] = {}           # vehicle -> dead reckoning, S_k
         self._archives: dict[int, BearingArchive] = {}    # vehicle -> archived bearings
         self._chunks: dict[int, int] = {}                 # vehicle -> factor index of its archive factor
@@ -202,8 +268,35 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
             return azimuth_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma, noise)
         return body_bearing_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma, noise)
 
+    @staticmethod
+    def _merged_factor(key: int, frame: str, merged: MergedBearings):
+        """The factor of ``merged``: its weighted mean, sigma ``W^-1/2``, Gaussian (its
+        robust weights are already in ``W``)."""
+        make = azimuth_factor if frame == "world" else body_bearing_factor
+        return make(key, SOURCE_KEY, merged.mean(), 1.0 / math.sqrt(merged.w))
 
-
+    def _merge_updates(self, entering: dict[int, list[BearingRecord]]) -> list[tuple[int, str, MergedBearings]]:
+        """The pending bearings past the cap folded into copies of their poses' merged
+        groups: (key, frame, group) to put in the graph in place of the old factor. A new
+        group's running mean starts from the pose's window bearings (committed, pending,
+        and ``entering``: those the source enters with)."""
+        c = self.config
+        out: dict[tuple[int, str], MergedBearings] = {}
+        for rec in self._merge_pending:
+            key = pose_key(rec.vehicle, rec.pose_index)
+            m = out.get((key, rec.frame))
+            if m is None:
+                old = self._merged.get(key, {}).get(rec.frame)
+                if old is not None:
+                    m = old.copy()
+                else:
+                    on = [r for r, _i in self._window.get(key, ())] + entering.get(key, []) + \
+                        [t[1] for _f, t in self._pending
+                         if t[0] == "bearing" and pose_key(t[1].vehicle, t[1].pose_index) == key]
+                    m = MergedBearings.start([r for r in on if r.frame == rec.frame], rec)
+                out[(key, rec.frame)] = m
+            m.add(rec, c.robust_loss, c.robust_k)
+        return [(key, frame, m) for (key, frame), m in out.items()]
 
     def _on_bearing(self, rec: BearingRecord) -> None:
         if not self._entered:
@@ -215,11 +308,13 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
             return
         key = pose_key(rec.vehicle, rec.pose_index)
         in_window = len(self._window.get(key, ())) + self._pending_on.get(key, 0)
-        if self._stays_in_window(key, self._tick + 1.0) and in_window < MAX_WINDOW_BEARINGS_PER_POSE:
+        if not self._stays_in_window(key, self._tick + 1.0):
+            self._archive_record(rec)     # its pose already left the window: straight into the archive
+        elif in_window < MAX_WINDOW_BEARINGS_PER_POSE:
             self._pending.append((self._bearing_factor(rec), ("bearing", rec)))
             self._pending_on[key] = self._pending_on.get(key, 0) + 1
-        else:  # its pose already left the window: straight into the archive
-            self._archive_record(rec)
+        else:
+            self._merge_pending.append(rec)
 
     def _stays_in_window(self, key: int, tick: float) -> bool:
         """True when pose ``key`` is still in the window after the update at ``tick`` (a
@@ -231,9 +326,9 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
 
     # -- archive -------------------------------------------------------------------------
     def _archive_record(self, rec: BearingRecord) -> None:
-        var = rec.sigma**2 + (self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0)
+        heading_var = self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0
         self._archives[rec.vehicle].add(self._walks[rec.vehicle], rec.pose_index, self.world_azimuth(rec),
-                                        math.sqrt(var))
+                                        rec.sigma, heading_var)
 
     def _anchors(self) -> dict[int, int]:
         """Each vehicle's oldest pose in the window after this update (window keys and
@@ -270,7 +365,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
             pose = np.array([p.x(), p.y(), p.theta()])
             f = arc.factor(self._walks[v], a, pose, source, SOURCE_KEY, key, self.config.robust_loss,
                            self.config.robust_k, source_cov=self._source_cov,
-                           force=force or v not in self._chunks)
+                           force=force or v not in self._chunks, poses=self.tracks[v].poses)
             if f is not None:
                 out.append((v, f))
         return out
@@ -286,6 +381,12 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
                 for rec, idx in entries:
                     self._archive_record(rec)
                     removals.append(idx)
+                changed = True
+            for m in self._merged.pop(key, {}).values():
+                for rec in m.recs:
+                    self._archive_record(rec)
+                if m.index is not None:
+                    removals.append(m.index)
                 changed = True
             del self._pose_tick[key]
         return changed
@@ -352,7 +453,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
                 self._source_prior = (x0.copy(), sigma)
                 graph.add(gtsam.PriorFactorPoint2(SOURCE_KEY, x0, gtsam.noiseModel.Isotropic.Sigma(2, sigma)))
                 tags.append(("source-prior",))
-            per_pose: dict[int, int] = {}
+            per_pose: dict[int, list[BearingRecord]] = {}
             skip = set(gated)
             first = self._pending_from or 0
             for i, rec in enumerate(self.bearings[first:], start=first):
@@ -362,14 +463,22 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
                 # the same cap as for later bearings: a robot that streamed bearings from
                 # one place before the source was observable must not bring thousands of
                 # factors into the window (each relinearised with the source)
-                if self._stays_in_window(key, self._tick) and per_pose.get(key, 0) < MAX_WINDOW_BEARINGS_PER_POSE:
-                    per_pose[key] = per_pose.get(key, 0) + 1
+                if not self._stays_in_window(key, self._tick):
+                    self._archive_record(rec)
+                elif len(per_pose.get(key, ())) < MAX_WINDOW_BEARINGS_PER_POSE:
+                    per_pose.setdefault(key, []).append(rec)
                     graph.add(self._bearing_factor(rec))
                     tags.append(("bearing", rec))
                 else:
-                    self._archive_record(rec)
+                    self._merge_pending.append(rec)
         if self._entered or entering:
             stamps[SOURCE_KEY] = self._tick
+            # bearings past the cap on window poses: each pose's group replaces its factor
+            for key, frame, m in self._merge_updates(per_pose if entering else {}):
+                if m.index is not None:
+                    removals.append(m.index)
+                graph.add(self._merged_factor(key, frame, m))
+                tags.append(("merged", key, frame, m))
             self._archive_leaving(removals)
         else:  # no bearing factors yet: poses leaving the window just leave the bookkeeping
             horizon = self._tick - self.config.lag + 1.0
@@ -405,7 +514,11 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
                 self._window.setdefault(pose_key(rec.vehicle, rec.pose_index), []).append((rec, idx))
             elif tag[0] == "chunk":
                 self._chunks[tag[1]] = idx
+            elif tag[0] == "merged":
+                tag[3].index = idx
+                self._merged.setdefault(tag[1], {})[tag[2]] = tag[3]
         self._pending_on = {}
+        self._merge_pending = []
         self._pending, self._values = [], gtsam.Values()
         if entering:
             self._entered = True
@@ -429,6 +542,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
             parts_m.append(m)
             parts_s.append(sig)
         recs = [rec for entries in self._window.values() for rec, _idx in entries]
+        recs += [rec for groups in self._merged.values() for m in groups.values() for rec in m.recs]
         if recs:
             parts_u.append(np.array([self.tracks[r.vehicle].poses[r.pose_index][:2] for r in recs]))
             parts_m.append(np.array([self.world_azimuth(r) for r in recs]))
@@ -480,7 +594,14 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
 
     @property
     def archived_bearings(self) -> int:
+        """Bearings in the archive (their poses left the window)."""
         return sum(len(a) for a in self._archives.values())
+
+    @property
+    def window_bearings(self) -> int:
+        """Bearings on window poses: their own factors, and those merged past the cap."""
+        return sum(len(v) for v in self._window.values()) + \
+            sum(len(m.recs) for groups in self._merged.values() for m in groups.values())
 
     def joint_covariance(self, vehicle: int) -> np.ndarray | None:
         """(4, 4) joint covariance of (u_K, s) in the world frame, from iSAM2.

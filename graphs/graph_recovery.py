@@ -163,7 +163,7 @@ class GraphEstimatorRecovery:
         their chi^2 by more than ``resolve_chi2``, rebuild the smoother there. Amortised
         O(1) a bearing; a rebuild is O(window + archive)."""
         c = self.config
-        n = self.archived_bearings + sum(len(v) for v in self._window.values())
+        n = self.archived_bearings + self.window_bearings
         if n - self._check_mark < max(1.0, c.resolve_growth * self._check_mark):
             return
         self._check_mark = n
@@ -243,6 +243,10 @@ class GraphEstimatorRecovery:
             for rec, _idx in entries:
                 graph.add(self._bearing_factor(rec))
                 tags.append(("bearing", rec))
+        for key, groups in self._merged.items():
+            for frame, m in groups.items():
+                graph.add(self._merged_factor(key, frame, m))
+                tags.append(("merged", m))
         s0 = np.asarray(source, dtype=float)
         frames = {v: arc.frame for v, arc in self._archives.items()}   # restored if GTSAM refuses
         for v, f in self._archive_factors(s0, values, force=True):
@@ -266,6 +270,8 @@ class GraphEstimatorRecovery:
                 window.setdefault(pose_key(rec.vehicle, rec.pose_index), []).append((rec, i))
             elif tag[0] == "chunk":
                 self._chunks[tag[1]] = i
+            elif tag[0] == "merged":
+                tag[1].index = i
         self._window = window
         self._refresh_estimates(full=True)
         self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
@@ -285,6 +291,7 @@ class GraphEstimatorRecovery:
         self._smoother = self._new_smoother()
         self._pending, self._values = [], gtsam.Values()
         self._window, self._pose_tick = {}, {}
+        self._merged, self._merge_pending = {}, []
         self._archives = {v: BearingArchive() for v in self.tracks}
         self._chunks = {}
         self._pending_on = {}

@@ -24,6 +24,8 @@ from typing import Any
 import pytest
 import zenoh
 
+import robustloc  # noqa: F401  (first: one BLAS thread, before any test module loads numpy)
+
 
 def free_port(kind: str = "tcp") -> int:
     """An unused port on 127.0.0.1 (``kind`` "tcp" or "udp")."""

@@ -76,8 +76,8 @@ def test_all_bearings_from_one_point_reports_no_baseline():
 def test_bearings_streamed_from_one_place_enter_the_window_capped():
     """A robot streams 300 bearings from where it stands (not observable from one point),
     moves a little and streams 300 more: when the source enters, each of the two poses
-    brings at most MAX_WINDOW_BEARINGS_PER_POSE factors into the window (the rest go to
-    the archive, as for bearings that arrive later), none is lost, and the estimate is
+    brings at most MAX_WINDOW_BEARINGS_PER_POSE factors into the window and one merged
+    factor of the rest (as for bearings that arrive later), none is lost, and the estimate is
     right."""
     est = E.GraphEstimator()
     est.add_vehicle(1, (0.5, 0.0, 0.0))
@@ -98,9 +98,9 @@ def test_bearings_streamed_from_one_place_enter_the_window_capped():
     factors = est._smoother.getFactors()
     on_source = sum(1 for i in range(factors.size()) if factors.exists(i) and len(factors.at(i).keys()) == 2
                     and E.SOURCE_KEY in factors.at(i).keys() and i not in est._chunks.values())
-    assert on_source <= 2 * E.MAX_WINDOW_BEARINGS_PER_POSE
-    in_window = sum(len(v) for v in est._window.values())
-    assert est.archived_bearings + in_window == len(est.bearings) == 600
+    # per pose: its own factors up to the cap, then one factor of those merged past it
+    assert on_source <= 2 * (E.MAX_WINDOW_BEARINGS_PER_POSE + 1)
+    assert est.archived_bearings + est.window_bearings == len(est.bearings) == 600
     err = np.linalg.norm(snap.source - SOURCE)
     assert err < 3 * math.sqrt(np.linalg.eigvalsh(snap.source_cov)[-1])
 
@@ -322,7 +322,10 @@ def _information(factor, source, pose):
 def test_archive_rows_folded_in_equal_a_rebuild():
     """Rows archived while the frame holds are folded into the kept normal equations: the
     factor equals one built from scratch at the same frame (to rounding), and with nothing
-    new and the estimate within the threshold no factor is emitted at all."""
+    new and the estimate within the threshold no factor is emitted at all. The new rows
+    fall on poses after the anchor, some of which already hold rows: their per-pose
+    contributions are replaced (the keyframes, placed by the rows up to the anchor, are
+    the same in both builds)."""
     from robustloc.graphs.archive import BearingArchive
 
     walk, arc, rng = _archive_fixture(200)
@@ -332,7 +335,7 @@ def test_archive_rows_folded_in_equal_a_rebuild():
     assert arc.factor(walk, 30, pose, src + 0.01, E.SOURCE_KEY, key, "huber", 3.0, source_cov=cov,
                       force=False) is None   # 0.1 sigma away, nothing new: the factor stands
     for _ in range(50):
-        i = int(rng.integers(25, 41))
+        i = int(rng.integers(31, 41))
         arc.add(walk, i, azimuth(SOURCE, walk.dr[i]) + rng.normal(0.0, 0.02), 0.02)
     kept = arc.factor(walk, 30, pose, src + 0.01, E.SOURCE_KEY, key, "huber", 3.0, source_cov=cov, force=False)
     fresh = BearingArchive()
@@ -389,5 +392,74 @@ def test_a_streaming_robot_rebuilds_its_archive_once_a_step(monkeypatch):
             updates_after_entry += est.update().observable
     assert updates_after_entry > 0.6 * steps * per_pose
     assert len(builds) <= 3 * steps + 0.25 * updates_after_entry, (len(builds), updates_after_entry)
-    assert est.archived_bearings + sum(len(v) for v in est._window.values()) + est.outliers == len(est.bearings)
+    assert est.archived_bearings + est.window_bearings + est.outliers == len(est.bearings)
     assert np.linalg.norm(est.source_estimate() - SOURCE) < 0.05
+
+
+def test_archive_rows_on_one_pose_carry_their_shared_error_exactly():
+    """n bearings archived on one pose share that pose's error given the anchor: the
+    archive factor's information on (source, anchor) equals the dense generalised least
+    squares with the covariance sigma^2 I + (g^T B g) 1 1^T (B the walk's bridge at the
+    pose), not n times one row's (which is what treating the rows as independent gives)."""
+    from robustloc.graphs.archive import BearingArchive, RandomWalk, floored_step_covariance
+
+    motion = MotionNoise(0.5, math.radians(5.0))          # odometry far above the sensor
+    walk = RandomWalk((0.0, 0.0), 1e-3)
+    for k in range(40):
+        d = 0.2 * np.array([math.cos(0.1 * k), math.sin(0.1 * k)])
+        walk.add_step(d, floored_step_covariance(motion, d))
+    src, sigma, p, anchor, n = np.array([6.0, 4.0]), 0.01, 12, 30, 20
+    rng = np.random.default_rng(0)
+    arc = BearingArchive()
+    for _ in range(n):
+        arc.add(walk, p, azimuth(src, walk.dr[p]) + rng.normal(0.0, sigma), sigma)
+    pose = np.r_[walk.dr[anchor], 0.4]
+    key = E.pose_key(1, anchor)
+    f = arc.factor(walk, anchor, pose, src, E.SOURCE_KEY, key, force=True)
+    lin = gtsam.Values()
+    lin.insert(E.SOURCE_KEY, src)
+    lin.insert(key, gtsam.Pose2(*pose))
+    got = f.linearize(lin).augmentedInformation()[:4, :4]
+    # dense: u_p = DR_p + C (u_A - DR_A) + xi, C = S_p S_A^-1, xi ~ N(0, S_p - S_p S_A^-1 S_p)
+    s_p, s_a = walk.covariance(p), walk.covariance(anchor)
+    c_p = s_p @ np.linalg.inv(s_a)
+    bridge = s_p - c_p @ s_p
+    dv = src - walk.dr[p]
+    g = np.array([-dv[1], dv[0]]) / (dv @ dv)
+    rot = np.array([[math.cos(pose[2]), -math.sin(pose[2])], [math.sin(pose[2]), math.cos(pose[2])]])
+    row = np.r_[g, -(g @ c_p @ rot)]                     # d residual / d (source, anchor body xy)
+    jac = np.tile(row, (n, 1))
+    cov = sigma**2 * np.eye(n) + float(g @ bridge @ g) * np.ones((n, n))
+    want = jac.T @ np.linalg.solve(cov, jac)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
+    independent = jac.T @ jac / (sigma**2 + float(g @ bridge @ g))
+    assert np.trace(independent) > 5 * np.trace(want)    # the error this guards against
+
+
+def test_bearings_past_the_cap_merge_into_one_exact_factor():
+    """Bearings past MAX_WINDOW_BEARINGS_PER_POSE on one window pose are one factor whose
+    Gaussian information and gradient equal those of the separate factors."""
+    rng = np.random.default_rng(4)
+    pose, src, sigma = gtsam.Pose2(0.3, -0.2, 0.5), np.array([2.0, 1.5]), 0.02
+    key = E.pose_key(1, 3)
+    for frame in ("world", "body"):
+        recs = []
+        for i in range(12):
+            z = math.atan2(src[1] - pose.y(), src[0] - pose.x()) + rng.normal(0.0, sigma)
+            if frame == "body":
+                z = wrap_angle(z - pose.theta())
+            recs.append(E.BearingRecord(vehicle=1, pose_index=3, azimuth=z, frame=frame,
+                                        sigma=sigma * (1 + i % 3)))
+        merged = E.MergedBearings.start([], recs[0])
+        for r in recs:
+            merged.add(r, "none", 3.0)
+        one = E.GraphEstimator._merged_factor(key, frame, merged)
+        make = E.azimuth_factor if frame == "world" else E.body_bearing_factor
+        at = gtsam.Values()
+        at.insert(key, gtsam.Pose2(0.31, -0.18, 0.49))        # away from the data: gradients too
+        at.insert(E.SOURCE_KEY, src + [0.05, -0.03])
+        want = sum(make(key, E.SOURCE_KEY, r.azimuth, r.sigma).linearize(at).augmentedInformation()
+                   for r in recs)
+        got = one.linearize(at).augmentedInformation()
+        # the constant term (last diagonal entry) differs by the spread of the bearings
+        np.testing.assert_allclose(got[:-1, :], want[:-1, :], rtol=1e-6, atol=1e-9 * np.abs(want).max())

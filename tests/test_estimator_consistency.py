@@ -229,3 +229,38 @@ def test_before_entry_the_estimate_is_the_maximum_likelihood_not_the_short_pseud
 def test_config_rejects_bad_robust_settings(field, value):
     with pytest.raises(InputError):
         replace(E.EstimatorConfig(), **{field: value})
+
+
+def _streamed(per_pose, seed, frame):
+    """60 steps of 0.2 m on a widening curve, odometry at 50x the paper's bounds (50 % of
+    the step, 5 deg), ``per_pose`` bearings of sigma 0.01 rad at every pose, lag 5."""
+    rng = np.random.default_rng(seed)
+    est = E.GraphEstimator(E.EstimatorConfig(lag=5, motion=MotionNoise(0.5, math.radians(5.0)), bearing_std=0.01))
+    src, pos = np.array([6.0, 4.0]), np.zeros(2)
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    for k in range(60):
+        h = 0.1 * k
+        d = 0.2 * np.array([math.cos(h), math.sin(h)])
+        est.add_odometry(1, d, h)
+        pos = pos + d * (1 + rng.uniform(-0.5, 0.5))
+        for _ in range(per_pose):
+            z = azimuth(src, pos) + rng.normal(0.0, 0.01)
+            est.add_bearing(1, z if frame == "world" else wrap_angle(z - h), sigma=0.01, frame=frame)
+        snap = est.update()
+    return snap, batch_optimum(est)
+
+
+@pytest.mark.parametrize("per_pose,frame,gap", [(4, "world", 0.6), (20, "world", 1.0), (20, "body", 0.6)])
+def test_several_bearings_a_pose_keep_the_batch_covariance_when_odometry_dominates(per_pose, frame, gap):
+    """A streaming sensor with dominant odometry: the bearings of one pose share its
+    error (and, in the body frame, its heading's). The source covariance stays the batch
+    optimum's (determinant ratio within [0.85, 1.2]; it was 0.65 at 4 bearings a pose and
+    0.21 at 20 when the archive treated them as independent) and the estimate within
+    ``gap`` batch standard deviations of the optimum (measured at most 0.36 / 0.86 / 0.39
+    over 10 seeds)."""
+    for seed in (0, 1):
+        snap, best = _streamed(per_pose, seed, frame)
+        ratio = np.linalg.det(snap.source_cov) / np.linalg.det(best.source_cov)
+        assert 0.85 < ratio < 1.2, (seed, ratio)
+        d = snap.source - best.source
+        assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < gap, seed
