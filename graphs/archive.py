@@ -20,9 +20,13 @@ So every archived bearing is one row of a factor on (source, anchor): residual
 ``sigma_k^2 = sigma^2 + g_k^T B_k g_k``. The common random walk up to the anchor enters
 exactly, through the anchor variable; only the bridge part is treated per bearing.
 The rows are stacked, whitened and reduced to the square root of their normal
-equations, one Gaussian factor with 2 source + 3 pose columns, rebuilt at the current
-estimate when the anchor moves or the estimate leaves the linearisation point, and
-otherwise kept, the rows archived meanwhile folded in at O(new rows).
+equations, one Gaussian factor with 2 source + 3 pose columns. A *full build*
+(:class:`_Frame`, O(K)) linearises every row at the current estimate; it happens when the
+source leaves its linearisation point, the anchor's estimate leaves its own, or the rows
+have grown by half since the last one. Between full builds the information is carried
+along the walk (:class:`_Chain`, O(1) a step): when the anchor moves on, the old anchor is
+integrated out through the walk's backward conditional, and the rows of each pose that
+leaves the window fold in exactly on it, at its window estimate.
 """
 
 from __future__ import annotations
@@ -200,23 +204,6 @@ class _Frame:
         #: per pose index: W = sum rho / sigma^2 and T = sum rho r / sigma^2 of its rows folded
         self.w, self.t = np.zeros(0), np.zeros(0)
 
-    def holds(self, anchor: int, anchor_pose, source, source_cov, loss: str, k: float) -> bool:
-        """True when a build at (anchor, anchor_pose, source) may keep this frame."""
-        if anchor != self.anchor or loss != self.loss or k != self.k or source_cov is None:
-            return False
-        ua = np.asarray(anchor_pose, dtype=float)
-        if abs(wrap_angle(float(ua[2] - self.ua[2]))) > RELINEARIZE_HEADING:
-            return False
-        try:
-            info = np.linalg.inv(np.asarray(source_cov, dtype=float))
-        except np.linalg.LinAlgError:
-            return False
-        lim = RELINEARIZE_MAHALANOBIS**2
-        for d in (np.asarray(source, dtype=float) - self.src, ua[:2] - self.ua[:2]):
-            if not float(d @ info @ d) <= lim:
-                return False
-        return True
-
     def terms(self, a: np.ndarray, jacobian: bool = True):
         """Rows ``a`` (archive rows) at this frame: (jac (ncol, m) or None, residuals
         r (m,) rad, positions (m, 2), shared variances c (m,) rad^2). ``jac`` is the
@@ -333,8 +320,9 @@ class _Frame:
             self._root[4:, 4:] = root
         return self._root
 
-    def factor(self, source_key: int, anchor_key: int) -> gtsam.LinearContainerFactor:
-        """The normal equations so far, the bridge eliminated, as one Gaussian factor."""
+    def reduced(self) -> tuple[np.ndarray, np.ndarray]:
+        """The normal equations so far with the bridge eliminated: (H (4, 4), b (4,)) on
+        (source, the anchor's body-frame translation) at the linearisation point."""
         h, b, nk = self.h, self.b, self.nk
         if nk:
             t = self._bridge_root()
@@ -345,20 +333,7 @@ class _Frame:
             hx = np.linalg.solve(h[4:, 4:], np.c_[h[4:, :4], b[4:]])
             b = b[:4] - h[:4, 4:] @ hx[:, 4]
             h = h[:4, :4] - h[:4, 4:] @ hx[:, :4]
-        # |J d + e|^2 -> d^T H d + 2 b^T d + const; its square root R (R^T R = H,
-        # eigen-decomposition: H may be rank deficient) carries the same normal equations
-        lam, vec = np.linalg.eigh(0.5 * (h + h.T))
-        ok = lam > 1e-12 * max(lam[-1], 1e-300)
-        r4 = np.sqrt(lam[ok])[:, None] * vec[:, ok].T
-        rhs = -(vec[:, ok].T @ b) / np.sqrt(lam[ok])
-        r = np.zeros((r4.shape[0], 5))              # the anchor's heading column is zero
-        r[:, :4] = r4
-        jf = gtsam.JacobianFactor(source_key, r[:, :2], anchor_key, r[:, 2:], rhs,
-                                  gtsam.noiseModel.Unit.Create(r.shape[0]))
-        lin = gtsam.Values()
-        lin.insert(source_key, self.src)
-        lin.insert(anchor_key, gtsam.Pose2(*self.ua))
-        return gtsam.LinearContainerFactor(jf, lin)
+        return h, b
 
     def deviations(self, walk: RandomWalk, poses: np.ndarray, source, anchor_pose) -> np.ndarray:
         """Estimated deviations ``u - DR`` (n, 2) of poses ``poses`` (indices <= the anchor)
@@ -387,10 +362,141 @@ class _Frame:
         zpad = np.zeros((nk + 2, 2))
         zpad[1:-1] = (t[4:, 4:] @ (self.eta0 + deta)).reshape(-1, 2)
         seg = np.clip(np.searchsorted(self.kf, poses, side="left"), 1, len(self.kf) - 1)
-        lo, hi = self.cum_kf[seg - 1].reshape(-1, 2, 2), self.cum_kf[seg].reshape(-1, 2, 2)
-        m = (cum.reshape(-1, 2, 2) - lo) @ np.linalg.pinv(hi - lo)
+        lo, hi = self.cum_kf[seg - 1], self.cum_kf[seg]
+        d00, d01, d11 = hi[:, 0] - lo[:, 0], hi[:, 1] - lo[:, 1], hi[:, 3] - lo[:, 3]
+        det = np.maximum(d00 * d11 - d01 * d01, 1e-300)
+        inv = np.stack([d11, -d01, -d01, d00], axis=1).reshape(-1, 2, 2) / det[:, None, None]
+        m = (cum - lo).reshape(-1, 2, 2) @ inv                 # (S_k - S_L)(S_R - S_L)^-1
         zl = zpad[seg - 1]
         return out + zl + (m @ (zpad[seg] - zl)[:, :, None])[:, :, 0]
+
+
+def _tangent(theta: float) -> np.ndarray:
+    """(4, 4) map from (source, body-frame translation) to (source, world translation)."""
+    c, s = math.cos(theta), math.sin(theta)
+    m = np.eye(4)
+    m[2:, 2:] = [[c, -s], [s, c]]
+    return m
+
+
+def _square_root(h: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, r) with ``|R d + r|^2 = d^T h d + 2 b^T d + const`` (eigen-decomposition: h may
+    be rank deficient; its null directions are dropped)."""
+    lam, vec = np.linalg.eigh(0.5 * (h + h.T))
+    ok = lam > 1e-12 * max(float(lam[-1]), 1e-300)
+    root = np.sqrt(lam[ok])
+    return root[:, None] * vec[:, ok].T, (vec[:, ok].T @ b) / root
+
+
+class _Chain:
+    """The archive's information as normal equations on (source, the anchor's world
+    translation) at a linearisation point, carried along the walk as the anchor moves.
+
+    Given the anchor ``u_a``, the rows archived so far are independent of every later
+    position (the walk is Markov), so moving the anchor to a later pose ``u_b`` integrates
+    ``u_a`` out through the walk's backward conditional
+    ``u_a | u_b ~ N(DR_a + K (u_b - DR_b), S_a - K S_a)``, ``K = S_a S_b^-1``: exact for the
+    linear-Gaussian model, O(1), with no keyframe approximation. Rows on the anchor itself
+    fold in exactly (their positions are the anchor's). Rows of a pose are folded at that
+    pose's estimate when the anchor reaches it, so they keep the window's smoothing."""
+
+    def __init__(self, anchor: int, src, ua, h: np.ndarray, b: np.ndarray, loss: str, k: float,
+                 n: int) -> None:
+        self.anchor, self.loss, self.k, self.n = anchor, loss, k, n
+        self.src = np.asarray(src, dtype=float).copy()
+        self.ua = np.asarray(ua, dtype=float)[:2].copy()       # the anchor's linearisation point
+        self.h, self.b = h, b
+        self.pose_w = self.pose_t = 0.0                          # W, T of the anchor pose's rows
+        self.built_at = n                                        # rows at the last full build
+        self.heading = math.nan                                  # the anchor's heading at the last factor
+
+    @classmethod
+    def from_frame(cls, fr: "_Frame") -> "_Chain":
+        h, b = fr.reduced()
+        m = _tangent(fr.ua[2]).T                                # body = R^T world
+        ch = cls(fr.anchor, fr.src, fr.ua, m.T @ h @ m, m.T @ b, fr.loss, fr.k, fr.n)
+        if len(fr.w) > fr.anchor:
+            ch.pose_w, ch.pose_t = float(fr.w[fr.anchor]), float(fr.t[fr.anchor])
+        return ch
+
+    def holds(self, source, source_cov, loss: str, k: float) -> bool:
+        """True while the source is within RELINEARIZE_MAHALANOBIS of the linearisation point."""
+        if loss != self.loss or k != self.k or source_cov is None:
+            return False
+        try:
+            info = np.linalg.inv(np.asarray(source_cov, dtype=float))
+        except np.linalg.LinAlgError:
+            return False
+        d = np.asarray(source, dtype=float) - self.src
+        return bool(float(d @ info @ d) <= RELINEARIZE_MAHALANOBIS**2)
+
+    def fold(self, a: np.ndarray) -> None:
+        """Add rows ``a`` on the anchor pose (all of one pose), with its shared heading
+        variance (:meth:`_Frame.fold`'s per-pose information)."""
+        dx, dy = self.src[0] - self.ua[0], self.src[1] - self.ua[1]
+        rho2 = max(dx * dx + dy * dy, 1e-300)
+        g = np.array([-dy / rho2, dx / rho2])
+        r = wrap_angle(math.atan2(dy, dx) - a[:, 1])
+        sig0, c = a[:, 2], float(a[0, 8])
+        rho = np.ones(len(r)) if self.loss == "none" else \
+            robust_weight(r / np.sqrt(sig0 * sig0 + c), self.loss, self.k)
+        wi = rho / (sig0 * sig0)
+        w_old, t_old = self.pose_w, self.pose_t
+        w_new, t_new = w_old + float(wi.sum()), t_old + float((wi * r).sum())
+        alpha = w_new / (1.0 + c * w_new) - w_old / (1.0 + c * w_old)
+        beta = t_new / (1.0 + c * w_new) - t_old / (1.0 + c * w_old)
+        j = np.r_[g, -g]
+        self.h = self.h + alpha * np.outer(j, j)
+        self.b = self.b + beta * j
+        self.pose_w, self.pose_t = w_new, t_new
+        self.n += len(a)
+
+    def advance(self, walk: RandomWalk, to: int, lin) -> None:
+        """Move the anchor to pose ``to`` (later), linearised at ``lin`` (its estimate)."""
+        a = self.anchor
+        lin = np.asarray(lin, dtype=float)[:2]
+        s_a, s_b = walk.covariance(a), walk.covariance(to)
+        gain = s_a @ np.linalg.inv(s_b)
+        p = s_a - gain @ s_a
+        p = 0.5 * (p + p.T)
+        off = walk.dr[a] + gain @ (lin - walk.dr[to]) - self.ua   # delta u_a at delta u_b = 0
+        r, e = _square_root(self.h, self.b)
+        if len(e):
+            rs, ru = r[:, :2], r[:, 2:]
+            cov = np.eye(len(e)) + ru @ p @ ru.T
+            low = np.linalg.cholesky(0.5 * (cov + cov.T))
+            jac = np.linalg.solve(low, np.c_[rs, ru @ gain])
+            res = np.linalg.solve(low, e + ru @ off)
+            self.h, self.b = jac.T @ jac, jac.T @ res
+        self.anchor, self.ua = to, lin.copy()
+        self.pose_w = self.pose_t = 0.0
+
+    def factor(self, source_key: int, anchor_key: int, heading: float) -> gtsam.LinearContainerFactor:
+        """The normal equations as one Gaussian factor on (source, anchor pose), the anchor
+        in the Pose2 tangent at (its linearisation point, ``heading``)."""
+        self.heading = float(heading)
+        return _emit(self.h, self.b, _tangent(heading), self.src, np.r_[self.ua, heading], source_key, anchor_key)
+
+
+def _emit(h_world: np.ndarray, b_world: np.ndarray, m: np.ndarray, src, pose, source_key: int,
+          anchor_key: int) -> gtsam.LinearContainerFactor:
+    """Normal equations on (source, world translation) as a factor in the Pose2 tangent
+    (``m``: body -> world of the translation); the anchor's heading column is zero."""
+    r4, e = _square_root(m.T @ h_world @ m, m.T @ b_world)
+    r = np.zeros((r4.shape[0], 5))
+    r[:, :4] = r4
+    jf = gtsam.JacobianFactor(source_key, r[:, :2], anchor_key, r[:, 2:], -e,
+                              gtsam.noiseModel.Unit.Create(r.shape[0]))
+    lin = gtsam.Values()
+    lin.insert(source_key, np.asarray(src, dtype=float))
+    lin.insert(anchor_key, gtsam.Pose2(*pose))
+    return gtsam.LinearContainerFactor(jf, lin)
+
+
+#: a full build (new keyframes, every row relinearised) also when the rows have grown by
+#: this fraction since the last one: the rows folded along the chain keep the estimates of
+#: their poses at the time, and this refreshes them at amortised O(1) a row
+REBUILD_GROWTH = 0.5
 
 
 class BearingArchive:
@@ -409,8 +515,10 @@ class BearingArchive:
 
     def __init__(self) -> None:
         self.rows: Rows | None = None
-        #: the frame of the factor built last (None before the first build)
+        #: the frame of the last full build (None before the first build)
         self.frame: _Frame | None = None
+        #: the information carried since, along the walk (:class:`_Chain`)
+        self.chain: _Chain | None = None
 
     def __len__(self) -> int:
         return 0 if self.rows is None else len(self.rows)
@@ -435,6 +543,14 @@ class BearingArchive:
         ``source`` (2,) and ``anchor_pose`` (x, y, theta); robust IRLS weights at that
         point; anchor columns in the Pose2 tangent (body frame). ``None`` when, with
         ``force`` off, the factor built last still holds and no row was added since.
+        ``poses``: the vehicle's pose estimates by index (where the rows of a pose that
+        left the window are linearised, and the last build's deviations).
+
+        Without ``force``, and while the source and the anchor stay within
+        RELINEARIZE_MAHALANOBIS of their linearisation points, the factor is carried
+        along the walk (:class:`_Chain`: O(1) an anchor step, O(new rows)); otherwise,
+        when a row falls before the carried anchor, or after half again as many rows as at
+        the last full build (REBUILD_GROWTH), the full build below runs (O(K)).
 
         Positions are deviations ``delta = u - DR`` from dead reckoning. The bridge between
         the start and the anchor is cut at up to ``KEYFRAMES`` interior poses (quantiles of
@@ -447,14 +563,41 @@ class BearingArchive:
         closed form (Schur complement), which keeps the correlation of archived bearings
         through the walk up to the keyframe spacing. A row on a pose after the anchor uses
         ``u_A - DR_A`` and the variance ``S_k - S_A``."""
-        fr = self.frame
-        if force or fr is None or not fr.holds(anchor, anchor_pose, source, source_cov, loss, k):
-            fr = self.frame = _Frame(walk, anchor, anchor_pose, source, loss, k, self.rows.array,
+        ch = self.chain
+        pose = np.asarray(anchor_pose, dtype=float)
+        new = self.rows.array[ch.n:] if ch is not None else None
+        full = (force or ch is None or not ch.holds(source, source_cov, loss, k) or anchor < ch.anchor
+                or (len(new) and not ch.anchor <= float(new[:, 0].min()) <= float(new[:, 0].max()) <= anchor)
+                or len(self) - ch.built_at > REBUILD_GROWTH * max(ch.built_at, 16))
+        if not full and anchor == ch.anchor:
+            # the same anchor: relinearise when its estimate has left the linearisation point
+            full = not ch.holds(ch.src + (pose[:2] - ch.ua), source_cov, loss, k)
+            if not full and not len(new) and abs(wrap_angle(float(pose[2]) - ch.heading)) <= RELINEARIZE_HEADING:
+                return None      # the factor in the graph still holds
+        if full:
+            fr = self.frame = _Frame(walk, anchor, pose, source, loss, k, self.rows.array,
                                      self._deviations(walk, source, poses))
-        elif fr.n == len(self):
-            return None
-        fr.fold(self.rows.array[fr.n:])
-        return fr.factor(source_key, anchor_key)
+            fr.fold(self.rows.array)
+            ch = self.chain = _Chain.from_frame(fr)
+            return ch.factor(source_key, anchor_key, float(pose[2]))
+        # along the chain: rows pose by pose, each folded when the anchor reaches its pose
+        new = new[np.argsort(new[:, 0], kind="stable")]
+        for part in np.split(new, np.flatnonzero(np.diff(new[:, 0])) + 1) if len(new) else ():
+            p = int(part[0, 0])
+            if p > ch.anchor:
+                ch.advance(walk, p, self._estimate(walk, p, ch, poses))
+            ch.fold(part)
+        if anchor > ch.anchor:
+            ch.advance(walk, anchor, pose[:2])
+        return ch.factor(source_key, anchor_key, float(pose[2]))
+
+    @staticmethod
+    def _estimate(walk: RandomWalk, p: int, ch: "_Chain", poses) -> np.ndarray:
+        """Pose ``p``'s position estimate (its last window estimate from ``poses``), else
+        the chain anchor's carried by dead reckoning."""
+        if poses is not None and p < len(poses):
+            return np.asarray(poses[p], dtype=float)[:2]
+        return ch.ua + (walk.dr[p] - walk.dr[ch.anchor])
 
     def _deviations(self, walk: RandomWalk, source, poses):
         """``u - DR`` at pose indices, at the current estimate: up to the last frame's

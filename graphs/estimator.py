@@ -232,6 +232,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         self._entry_mark = 0                      # bearings at the last entry test
         self._check_mark = 0                      # in-graph bearings at the last re-solve check
         self._gate_covs: dict[int, tuple[int, np.ndarray]] = {}   # vehicle -> (pose index, joint cov)
+        self._last_vehicle: int | None = None     # the vehicle of the latest odometry step
         self._source_prior: tuple[np.ndarray, float] | None = None
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
@@ -255,6 +256,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         self._values.insert(key, gtsam.Pose2(*start))
 
     def _on_odometry(self, vehicle: int, index: int, d: np.ndarray, heading: float) -> None:
+        self._last_vehicle = vehicle
         a, b = pose_key(vehicle, index - 1), pose_key(vehicle, index)
         f = odometry_factor(a, b, d, heading, self.config.motion, self.config.odometry_heading_std)
         self._walks[vehicle].add_step(d, floored_step_covariance(self.config.motion, d))
@@ -529,7 +531,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         self._refresh_estimates()
         if self._entered:
             self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
-            self._source_cov = np.asarray(self._smoother.marginalCovariance(SOURCE_KEY), dtype=float).copy()
+            self._source_cov = self._source_marginal()
 
     # -- re-solve ------------------------------------------------------------------------
     def _graph_bearings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -613,16 +615,12 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         if not self._entered:
             return None
         tr = self._track(vehicle)
-        key = pose_key(vehicle, tr.last)
-        if key not in self._pose_tick:
+        if pose_key(vehicle, tr.last) not in self._pose_tick:
             return None
-        full = self._smoother.getISAM2().jointMarginalCovariance(gtsam.KeyVector([key, SOURCE_KEY])).fullMatrix()
-        th = tr.poses[tr.last][2]
-        c, s = math.cos(th), math.sin(th)
-        t = np.zeros((4, 5))
-        t[:2, :2] = [[c, -s], [s, c]]
-        t[2:, 3:] = np.eye(2)
-        return t @ full @ t.T
+        got = self._committed_joint(vehicle)
+        if got is None or got[0] != tr.last:
+            return None
+        return got[1].copy()
 
     def source_estimate(self) -> np.ndarray:
         """The source estimate (2,), or ObservabilityError saying why there is none yet."""

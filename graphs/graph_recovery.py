@@ -42,12 +42,13 @@ MIN_ENTRY_BEARINGS = 5
 class GraphEstimatorRecovery:
     """Entry, gate and recovery of :class:`~robustloc.graphs.estimator.GraphEstimator` (its state)."""
 
-    def _gate_joint(self, vehicle: int, index: int) -> np.ndarray | None:
-        """(4, 4) covariance of (u_index, s): the latest committed pose's joint marginal (one
-        per vehicle and update) plus the commanded steps since, or None."""
-        tr = self.tracks[vehicle]
+    def _committed_joint(self, vehicle: int) -> tuple[int, np.ndarray] | None:
+        """(j, (4, 4) world-frame covariance of (u_j, s)) for the vehicle's latest committed
+        pose j: one iSAM2 joint marginal per vehicle and update, shared by the gate, the
+        source marginal and :meth:`joint_covariance`; None when there is none."""
         cached = self._gate_covs.get(vehicle)
         if cached is None:
+            tr = self.tracks[vehicle]
             j = tr.last
             while j > 0 and pose_key(vehicle, j) not in self._pose_tick:
                 j -= 1
@@ -65,13 +66,31 @@ class GraphEstimatorRecovery:
             t[2:, 3:] = np.eye(2)
             cached = (j, t @ full @ t.T)
             self._gate_covs[vehicle] = cached
+        return cached
+
+    def _gate_joint(self, vehicle: int, index: int) -> np.ndarray | None:
+        """(4, 4) covariance of (u_index, s): the latest committed pose's joint marginal
+        (:meth:`_committed_joint`) plus the commanded steps since, or None."""
+        cached = self._committed_joint(vehicle)
+        if cached is None:
+            return None
         j, joint = cached
         if index < j:
             return None
         joint = joint.copy()
-        for d, _h in tr.steps[j:index]:
+        for d, _h in self.tracks[vehicle].steps[j:index]:
             joint[:2, :2] += self.config.motion.step_covariance(math.atan2(d[1], d[0]), float(np.hypot(*d)))
         return joint
+
+    def _source_marginal(self) -> np.ndarray:
+        """The source's marginal covariance: the source block of the joint the gate and
+        the planner read next (the vehicle that took the latest step), so that one joint
+        query serves all three."""
+        v = self._last_vehicle if self._last_vehicle in self.tracks else next(iter(self.tracks), None)
+        got = self._committed_joint(v) if v is not None else None
+        if got is not None:
+            return got[1][2:, 2:].copy()
+        return np.asarray(self._smoother.marginalCovariance(SOURCE_KEY), dtype=float).copy()
 
     def _is_outlier(self, rec: BearingRecord) -> bool:
         """The gate: |predicted residual| > outlier_gate x its predicted std."""
@@ -274,9 +293,9 @@ class GraphEstimatorRecovery:
                 tag[1].index = i
         self._window = window
         self._refresh_estimates(full=True)
-        self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
-        self._source_cov = np.asarray(self._smoother.marginalCovariance(SOURCE_KEY), dtype=float).copy()
         self._gate_covs = {}
+        self._source = np.asarray(self._smoother.calculateEstimatePoint2(SOURCE_KEY), dtype=float).copy()
+        self._source_cov = self._source_marginal()
 
     def _rollback(self) -> None:
         """Rebuild a working smoother from the records after GTSAM refused an update.

@@ -320,29 +320,53 @@ def _information(factor, source, pose):
 
 
 def test_archive_rows_folded_in_equal_a_rebuild():
-    """Rows archived while the frame holds are folded into the kept normal equations: the
-    factor equals one built from scratch at the same frame (to rounding), and with nothing
-    new and the estimate within the threshold no factor is emitted at all. The new rows
-    fall on poses after the anchor, some of which already hold rows: their per-pose
-    contributions are replaced (the keyframes, placed by the rows up to the anchor, are
-    the same in both builds)."""
-    from robustloc.graphs.archive import BearingArchive
+    """Rows folded into a frame's normal equations in two batches equal one fold of them
+    all (to rounding), also when the second batch adds rows to poses that already hold
+    some: their per-pose contributions are replaced, not added."""
+    from robustloc.graphs.archive import _Frame
 
     walk, arc, rng = _archive_fixture(200)
-    pose, src, cov = np.array([0.6, 1.1, 0.3]), SOURCE + 0.01, np.eye(2) * 1e-2
-    key = E.pose_key(1, 30)
-    arc.factor(walk, 30, pose, src, E.SOURCE_KEY, key, "huber", 3.0, source_cov=cov, force=True)
-    assert arc.factor(walk, 30, pose, src + 0.01, E.SOURCE_KEY, key, "huber", 3.0, source_cov=cov,
-                      force=False) is None   # 0.1 sigma away, nothing new: the factor stands
+    pose, src = np.array([0.6, 1.1, 0.3]), SOURCE + 0.01
     for _ in range(50):
-        i = int(rng.integers(31, 41))
+        i = int(rng.integers(0, 41))
         arc.add(walk, i, azimuth(SOURCE, walk.dr[i]) + rng.normal(0.0, 0.02), 0.02)
-    kept = arc.factor(walk, 30, pose, src + 0.01, E.SOURCE_KEY, key, "huber", 3.0, source_cov=cov, force=False)
+    rows = arc.rows.array
+    two = _Frame(walk, 30, pose, src, "huber", 3.0, rows)
+    two.fold(rows[:200])
+    two.fold(rows[200:])
+    one = _Frame(walk, 30, pose, src, "huber", 3.0, rows)
+    one.fold(rows)
+    for x, y in zip(two.reduced(), one.reduced()):
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-9 * np.abs(y).max())
+
+
+def test_archive_carried_along_the_walk_equals_a_full_build():
+    """Moving the anchor on integrates the old one out through the walk's backward
+    conditional: with rows on two poses (each alone in its keyframe segment, where the
+    full build is exact too) and the same linearisation points, the factor carried from
+    anchor 30 to 35 equals one built from scratch at 35; and with nothing new and the
+    estimate unchanged, no factor is emitted at all."""
+    from robustloc.graphs.archive import BearingArchive
+
+    walk, _arc, rng = _archive_fixture(0)
+    arc = BearingArchive()
+    for p in (10, 30):
+        for _ in range(5):
+            arc.add(walk, p, azimuth(SOURCE, walk.dr[p]) + rng.normal(0.0, 0.02), 0.02)
+    src, cov = SOURCE + 0.01, np.eye(2) * 1e-2
+    at = {a: np.r_[walk.dr[a], 0.3] for a in (30, 35)}
+    arc.factor(walk, 30, at[30], src, E.SOURCE_KEY, E.pose_key(1, 30), source_cov=cov, force=True)
+    assert arc.factor(walk, 30, at[30], src, E.SOURCE_KEY, E.pose_key(1, 30), source_cov=cov, force=False) is None
+    carried = arc.factor(walk, 35, at[35], src, E.SOURCE_KEY, E.pose_key(1, 35), source_cov=cov, force=False)
+    assert arc.frame.anchor == 30 and arc.chain.anchor == 35      # no full build
     fresh = BearingArchive()
     fresh.rows = arc.rows
-    built = fresh.factor(walk, 30, pose, src, E.SOURCE_KEY, key, "huber", 3.0, source_cov=cov, force=True)
-    a, b = _information(kept, src, pose), _information(built, src, pose)
-    np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * np.abs(b).max())
+    built = fresh.factor(walk, 35, at[35], src, E.SOURCE_KEY, E.pose_key(1, 35), source_cov=cov, force=True)
+    lin = gtsam.Values()
+    lin.insert(E.SOURCE_KEY, src)
+    lin.insert(E.pose_key(1, 35), gtsam.Pose2(*at[35]))
+    a, b = (f.linearize(lin).augmentedInformation()[:-1, :-1] for f in (carried, built))
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9 * np.abs(b).max())
 
 
 def test_archive_frame_moves_with_the_anchor_and_the_estimate():
@@ -463,3 +487,25 @@ def test_bearings_past_the_cap_merge_into_one_exact_factor():
         got = one.linearize(at).augmentedInformation()
         # the constant term (last diagonal entry) differs by the spread of the bearings
         np.testing.assert_allclose(got[:-1, :], want[:-1, :], rtol=1e-6, atol=1e-9 * np.abs(want).max())
+
+
+def test_importing_robustloc_limits_blas_to_one_thread():
+    """A script that imports numpy first and robustloc after runs its BLAS on one thread
+    (the estimator's matrices are small; threads only contend); a BLAS thread count set
+    in the environment wins."""
+    import os
+    import subprocess
+    import sys
+
+    import robustloc
+
+    code = ("import numpy, robustloc; from threadpoolctl import threadpool_info; "
+            "print(max(i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'))")
+    env = {k: v for k, v in os.environ.items() if k not in robustloc._BLAS_VARS}
+    got = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
+                         check=True)
+    assert got.stdout.strip() == "1"
+    env["OPENBLAS_NUM_THREADS"] = "2"
+    got = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
+                         check=True)
+    assert got.stdout.strip() == "2"
