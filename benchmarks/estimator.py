@@ -1,9 +1,9 @@
 """Estimator update + marginal cost as the graph grows, and against GTSAM's native smoother.
 
-    python benchmarks/estimator.py [--sizes 100,1000] [--timed 300] [--lag 5] [--pause 0.045]
+    python benchmarks/estimator.py [--sizes 100,1000,2000] [--timed 300] [--lag 5] [--pause 0.045]
 
-Targets: growth <= 1.5 from the first to the last size; ``native_ratio`` <= 1.5 at 1000
-steps: the per-step p50 over that of GTSAM's own ``IncrementalFixedLagSmoother`` with
+Targets: growth <= 1.5 from the first to the last size (100 to 2000); ``native_ratio``
+<= 1.5 at 1000 steps: the per-step p50 over that of GTSAM's own ``IncrementalFixedLagSmoother`` with
 native factors (``PriorFactorPose2``, ``BetweenFactorPose2``, ``BearingFactor2D``) on
 the same drive, at the same lag and size, doing the same work a step (the update and the
 (pose, source) joint marginal the planner reads), stepped in the same rounds. The native
@@ -189,7 +189,7 @@ def marginals_per_step(lag: int, steps: int = 50) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", default="100,1000", help="graph sizes in steps, comma separated")
+    ap.add_argument("--sizes", default="100,1000,2000", help="graph sizes in steps, comma separated")
     ap.add_argument("--timed", type=int, default=300, help="timed steps per size, interleaved")
     ap.add_argument("--lag", type=int, default=EstimatorConfig().lag)
     ap.add_argument("--pause", type=float, default=0.0, help="s of sleep before an extra timed step per round")
@@ -210,8 +210,9 @@ def main() -> None:
         for n in sizes:
             out[f"native_step_ms_at_{n}"] = round(float(np.median(nat[n])), 4)
             print(f"{n:>8} native {np.median(nat[n]):>10.3f} ms   ratio {np.median(t[n]) / np.median(nat[n]):.2f}")
-        out["native_ratio"] = round(float(np.median(t[hi]) / np.median(nat[hi])), 3)
-        out["native_ratio_at"] = hi
+        at = 1000 if 1000 in nat else hi
+        out["native_ratio"] = round(float(np.median(t[at]) / np.median(nat[at])), 3)
+        out["native_ratio_at"] = at
     m = marginals_per_step(args.lag)
     out["joint_marginals_per_step"] = m.get("jointMarginalCovariance", 0.0)
     out["marginals_per_step"] = m.get("marginalCovariance", 0.0)
