@@ -108,8 +108,9 @@ def encode_frame(image: np.ndarray, meta: FrameMeta, *, encoding: str = "jpeg", 
     return FRAME_MAGIC + struct.pack(">I", len(header)) + header + buf.tobytes()
 
 
-def decode_frame(data: bytes | bytearray | memoryview, *, grayscale: bool = True) -> tuple[np.ndarray, FrameMeta]:
-    """Inverse of :func:`encode_frame`: (image uint8, metadata). Raises :class:`FrameError`."""
+def split_frame(data: bytes | bytearray | memoryview) -> tuple[FrameMeta, str, memoryview]:
+    """A camera sample's metadata, image encoding ("png" or "jpeg") and encoded image bytes,
+    without decoding the image. Raises :class:`FrameError`."""
     view = memoryview(data)
     if len(view) < 8 or bytes(view[:4]) != FRAME_MAGIC:
         raise FrameError("camera sample does not start with the RLCF magic")
@@ -124,8 +125,16 @@ def decode_frame(data: bytes | bytearray | memoryview, *, grayscale: bool = True
         raise FrameError("camera frame header has no type 'camera_frame'")
     if not isinstance(header.get("schema"), int) or header["schema"] > FRAME_SCHEMA:
         raise FrameError(f"camera frame schema {header.get('schema')!r} not supported")
-    meta = FrameMeta.from_dict(header)
-    image = cv2.imdecode(np.frombuffer(view[8 + hlen:], dtype=np.uint8),
+    encoding = header.get("encoding", "jpeg")
+    if encoding not in ENCODINGS:
+        raise FrameError(f"camera frame encoding {encoding!r} is not one of {ENCODINGS}")
+    return FrameMeta.from_dict(header), encoding, view[8 + hlen:]
+
+
+def decode_frame(data: bytes | bytearray | memoryview, *, grayscale: bool = True) -> tuple[np.ndarray, FrameMeta]:
+    """Inverse of :func:`encode_frame`: (image uint8, metadata). Raises :class:`FrameError`."""
+    meta, _encoding, encoded = split_frame(data)
+    image = cv2.imdecode(np.frombuffer(encoded, dtype=np.uint8),
                          cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_UNCHANGED)
     if image is None:
         raise FrameError("camera frame image could not be decoded (not PNG/JPEG?)")

@@ -40,6 +40,8 @@ from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.cli import add_common
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
+from robustloc.service.foxglove import FoxgloveView, add_foxglove_arguments, covariance_ellipse, view_from_args
+from robustloc.service.foxglove import subscribe as subscribe_view
 from robustloc.service.journal import check_creatable_dir
 from robustloc.sim.plots import map_axes
 from robustloc.sim.scenarios import load_scenario
@@ -105,7 +107,9 @@ class DemoResult:
         return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
 
 
-def run_demo_mission(opts: DemoOptions) -> DemoResult:
+def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> DemoResult:
+    """Run the mission of ``opts``; ``view``: a started live view, fed with the service's
+    outputs, the truth and the camera frames."""
     scenario = load_scenario(opts.scenario)
     journal = opts.out / "journal.db"
     # validated before anything is written
@@ -147,13 +151,18 @@ def run_demo_mission(opts: DemoOptions) -> DemoResult:
 
         subs = [svc_session.declare_subscriber(keys.estimate(opts.prefix), on_estimate),
                 svc_session.declare_subscriber(keys.sim_truth(opts.prefix), on_truth)]
+        if view is not None:
+            subs += subscribe_view(view, svc_session, opts.prefix, service=False)
         bridge = None
         sim = SitlVehicle(scenario, SitlConfig(vehicle=1, seed=opts.seed, lockstep=True, prefix=opts.prefix,
                                                camera=opts.camera, goniometer=not opts.camera),
                           session=veh_session)
         if opts.camera:
             bridge = VisionBridge(veh_session, 1, opts.prefix)
-        with Service(config, session=svc_session, tlog_dir=opts.out) as svc:
+        svc = Service(config, session=svc_session, tlog_dir=opts.out)
+        if view is not None:
+            svc.add_listener(view.publish)
+        with svc:
             with sim:
                 deadline = time.monotonic() + opts.timeout
                 done_steps = 0
@@ -218,11 +227,8 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
     if result.estimate is not None:
         ax.plot(result.estimate[1], result.estimate[0], "x", color="C2", ms=10, mew=2, label="estimate")
         if cov is not None:
-            c = np.asarray(cov)[::-1, ::-1]   # (east, north) order for the plot
-            w, v = np.linalg.eigh(c)
-            t = np.linspace(0, 2 * np.pi, 100)
-            ell = (v @ (np.sqrt(np.maximum(w, 0))[:, None] * 3 * np.vstack([np.cos(t), np.sin(t)])))
-            ax.plot(result.estimate[1] + ell[0], result.estimate[0] + ell[1], color="C2", lw=1,
+            ell = covariance_ellipse(result.estimate, cov, 3.0, 100)   # (north, east) points
+            ax.plot(np.append(ell[:, 1], ell[0, 1]), np.append(ell[:, 0], ell[0, 0]), color="C2", lw=1,
                     label="3-sigma ellipse")
     map_axes(ax)
     ax.set_aspect("equal", adjustable="datalim")
@@ -245,6 +251,7 @@ def register(sub: Any) -> None:
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
     add_common(d)
+    add_foxglove_arguments(d)
     d.set_defaults(func=run_demo)
 
 
@@ -260,6 +267,19 @@ def run_demo(args: argparse.Namespace) -> int:
                        candidates=args.candidates or 360, estimator=args.estimator or "graph",
                        guard=True if args.guard is None else args.guard, quiet=args.quiet,
                        timeout=args.timeout)
-    result = run_demo_mission(opts)
-    print(result.table())
+    view = view_from_args(args, name="robustloc demo")
+    if view is None:
+        result = run_demo_mission(opts)
+        print(result.table())
+        return 0 if result.completed else 1
+    with view:
+        print(f"robustloc demo: live view on {view.url} (Foxglove: open connection, Foxglove WebSocket; "
+              "layout docs/foxglove-layout.json)", flush=True)
+        result = run_demo_mission(opts, view)
+        print(result.table())
+        print(f"robustloc demo: the live view stays on {view.url}; Ctrl-C to stop", flush=True)
+        try:
+            threading.Event().wait()
+        except KeyboardInterrupt:
+            pass
     return 0 if result.completed else 1

@@ -1,4 +1,4 @@
-"""``robustloc serve`` and ``robustloc replay``."""
+"""``robustloc serve``, ``robustloc replay`` and ``robustloc view``."""
 
 from __future__ import annotations
 
@@ -10,13 +10,16 @@ import threading
 import time
 from typing import Any
 
-from robustloc.bridges.zenoh_session import add_zenoh_arguments
+from robustloc.bridges import keys
+from robustloc.bridges.zenoh_session import add_zenoh_arguments, describe, open_session, settings_from_args
 from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service import sdnotify
 from robustloc.service.config import load_config
 from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
 from robustloc.service.export import replay_journal, sigma_max
+from robustloc.service.foxglove import add_foxglove_arguments, run_view, view_from_args
+from robustloc.service.foxglove import layout as foxglove_layout
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +59,16 @@ def register(sub: Any) -> None:
     add_allow_unknown(p)
     add_common(p)
     add_zenoh_arguments(p)
+    add_foxglove_arguments(p)
     p.set_defaults(func=run_serve)
+
+    v = sub.add_parser("view", help="live view in Foxglove of a running service (subscribes over Zenoh)")
+    v.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="Zenoh key prefix (default robustloc)")
+    v.add_argument("--print-layout", action="store_true",
+                   help="print the Foxglove layout of these channels as JSON and exit (docs/foxglove-layout.json)")
+    add_foxglove_arguments(v)
+    add_zenoh_arguments(v)
+    v.set_defaults(func=run_view_command)
 
     r = sub.add_parser("replay", help="recompute the estimates of a journal offline and print them")
     r.add_argument("journal", help="journal file written by serve/demo")
@@ -95,18 +107,17 @@ def run_serve(args: argparse.Namespace) -> int:
     if args.print_config:
         print(to_toml(config), end="")
         return 0
-    stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    svc = Service(config, tlog_dir=args.tlog_dir)   # checks everything before the view binds its port
+    view = view_from_args(args)
+    stop, old = _stop_on_signals()
     try:
-        with Service(config, tlog_dir=args.tlog_dir) as svc:
+        if view is not None:
+            view.start()
+            svc.add_listener(view.publish)
+        with svc:
             print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
                   f"criterion {config.criterion}, journal {config.journal}; "
-                  f"zenoh {svc.zenoh_where}", flush=True)
+                  f"zenoh {svc.zenoh_where}" + ("" if view is None else f"; foxglove {view.url}"), flush=True)
             sdnotify.notify(f"READY=1\nSTATUS=serving vehicles {list(config.vehicles)}")
             watchdog = sdnotify.watchdog_interval()
             next_report = time.monotonic() + WAIT_REPORT
@@ -124,11 +135,51 @@ def run_serve(args: argparse.Namespace) -> int:
                     report = svc.waiting_report()
                     if report:
                         log.warning("%s", report)
+                        if view is not None:
+                            view.log_line("warning", report)
             sdnotify.notify("STOPPING=1")
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        if view is not None:
+            view.close()
+        _restore_signals(old)
     print("robustloc serve: stopped cleanly", flush=True)
+    return 0
+
+
+def _stop_on_signals() -> tuple[threading.Event, dict]:
+    """An event set by SIGTERM or SIGINT, and the handlers it replaced (_restore_signals)."""
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    return stop, {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+
+
+def _restore_signals(old: dict) -> None:
+    for s, h in old.items():
+        signal.signal(s, h)
+
+
+def run_view_command(args: argparse.Namespace) -> int:
+    if args.print_layout:
+        print(json.dumps(foxglove_layout(), indent=2))
+        return 0
+    if args.foxglove is None:
+        raise ConfigError("view needs --foxglove PORT (the WebSocket Foxglove connects to)")
+    prefix = keys.check_prefix(args.prefix)
+    settings = settings_from_args(args)
+    view = view_from_args(args, name="robustloc view")
+    with open_session(settings) as session, view:
+        print(f"robustloc view: prefix {prefix}; zenoh {describe(settings)}; foxglove {view.url}", flush=True)
+        stop, old = _stop_on_signals()
+        try:
+            run_view(session, prefix, view, stop, on_health=lambda level, text: log.log(
+                logging.INFO if level == "info" else logging.WARNING, "%s", text))
+        finally:
+            _restore_signals(old)
+    print("robustloc view: stopped", flush=True)
     return 0
 
 

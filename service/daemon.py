@@ -99,6 +99,11 @@ class _ZenohOutputs:
     def publish(self, topic: str, payload: bytes) -> None:
         self.svc.publishers[topic].put(payload)
         self.svc.remember(topic, payload)
+        for listener in self.svc.listeners:
+            try:
+                listener(topic, payload)
+            except Exception:   # noqa: BLE001 - an observer (a live view) must not stop the worker
+                log.exception("output listener %r failed", listener)
 
     def send(self, vehicle: int, msg: Any) -> None:
         self.svc.links[vehicle].send(msg)
@@ -160,6 +165,8 @@ class Service:
         self.zenoh_where = "a session opened by the caller"
         # topic -> {vehicle (plans) or 0: latest payload}, newest last; replaced, never mutated
         self._latest: dict[str, dict[int, bytes]] = {}
+        #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
+        self.listeners: list[Any] = []
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Service":
@@ -266,6 +273,12 @@ class Service:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    def add_listener(self, listener: Any) -> None:
+        """Call ``listener(topic, payload)`` with every estimate, plan and diagnostics the
+        service publishes (the bytes put on Zenoh), from the worker thread: it must return
+        at once (enqueue). A live view (service.foxglove) is one."""
+        self.listeners.append(listener)
 
     def snapshot(self) -> dict[str, Any]:
         """The latest ``service/state`` snapshot (a copy; refreshed by the worker, no GTSAM)."""

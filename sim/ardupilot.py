@@ -14,6 +14,7 @@ import enum
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from robustloc.bridges.autopilot import POSITION_ONLY_MASK, Mode  # noqa: F401  (the wire vocabulary's home)
+from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME
 
 
 #: mode number -> name, every Rover mode
@@ -46,8 +47,7 @@ MAX_TARGET_M = 1e7  # m: |x|, |y| of a target beyond this are refused
 SAME_TARGET_M = 1e-6  # m: a target this close to the current destination is the same one
 
 #: ArduPilot SITL default location (CMAC), the EKF origin and home of GLOBAL_POSITION_INT
-ORIGIN_LAT, ORIGIN_LON, ORIGIN_ALT_M = -35.363261, 149.165230, 584.0
-EARTH_RADIUS_M = 6378137.0
+ORIGIN_LAT, ORIGIN_LON, ORIGIN_ALT_M = ARDUPILOT_SITL_HOME
 
 STREAM_PARAMS = {  # SRx_ stream rate parameter -> messages (ArduPilot stream groups)
     "SR0_EXT_STAT": ("SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT"),

@@ -22,8 +22,9 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from robustloc.bridges.geodesy import geodetic_to_local, local_to_geodetic
 from robustloc.errors import InputError
-from robustloc.sim.ardupilot import (CAPABILITIES, DATA_STREAMS, EARTH_RADIUS_M, FLIGHT_SW_VERSION, ORIGIN_ALT_M,
+from robustloc.sim.ardupilot import (CAPABILITIES, DATA_STREAMS, FLIGHT_SW_VERSION, ORIGIN_ALT_M,
                                      ORIGIN_LAT, ORIGIN_LON, STREAM_PARAMS, STREAMABLE, Mode)
 from robustloc.sim.params import ParamTable
 
@@ -64,15 +65,12 @@ def system_status(armed: bool, failsafe: bool) -> int:
 
 def latlon(ne: np.ndarray) -> tuple[float, float]:
     """(lat, lon) in degrees of a LOCAL_NED position (m) about the EKF origin (flat earth)."""
-    lat = ORIGIN_LAT + math.degrees(ne[0] / EARTH_RADIUS_M)
-    lon = ORIGIN_LON + math.degrees(ne[1] / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT))))
-    return lat, lon
+    return local_to_geodetic(float(ne[0]), float(ne[1]), ORIGIN_LAT, ORIGIN_LON)
 
 
 def north_east(lat: float, lon: float) -> np.ndarray:
     """The LOCAL_NED position (m) of (lat, lon) degrees about the EKF origin: latlon's inverse."""
-    return np.array([math.radians(lat - ORIGIN_LAT) * EARTH_RADIUS_M,
-                     math.radians(lon - ORIGIN_LON) * EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT))])
+    return np.array(geodetic_to_local(lat, lon, ORIGIN_LAT, ORIGIN_LON))
 
 
 def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsafe: bool, belief: np.ndarray,

@@ -1,0 +1,531 @@
+"""Live view in Foxglove: the service's estimate, plans and diagnostics as Foxglove
+channels on the ``foxglove-sdk`` WebSocket server (docs/foxglove.md).
+
+One translator, :class:`FoxgloveView`, fed with the payloads the service publishes
+(``estimate``, ``plan``, ``diagnostics``: the same bytes as on Zenoh) and, where a
+simulator publishes them, the truth records and camera frames. Three ways to feed it:
+
+- ``robustloc serve --foxglove PORT``: a listener of the service's outputs
+  (:meth:`robustloc.service.daemon.Service.add_listener`), no truth, no camera;
+- ``robustloc view --foxglove PORT``: a separate process subscribing over Zenoh to a
+  running service (:func:`run_view`), with the truth and camera frames when published;
+- ``robustloc demo --foxglove PORT``: as ``view``, in the demo's process.
+
+Channels (frames: ``local_ned`` = MAV_FRAME_LOCAL_NED, x north, y east, z down; ``map``
+= east-north-up, the 3-D panel's display frame, joined by ``/tf``):
+
+========================================  ======================  ==============================
+topic                                     schema                  what
+========================================  ======================  ==============================
+``/robustloc/scene``                      foxglove.SceneUpdate    believed and true paths, the
+                                                                  source estimate and its 3-sigma
+                                                                  ellipse, the true source, each
+                                                                  vehicle's chosen heading/target
+``/tf``                                   foxglove.FrameTransforms  ``map`` -> ``local_ned``
+``/robustloc/vehicle/<id>/fix``           foxglove.LocationFix    estimated position, through the
+                                                                  home origin (a Map panel)
+``/robustloc/vehicle/<id>/fix_true``      foxglove.LocationFix    true position (where known)
+``/robustloc/vehicle/<id>/camera``        foxglove.CompressedImage  camera frames (view, demo)
+``/robustloc/log``                        foxglove.Log            rejections, health changes,
+                                                                  the serve loop's waiting lines
+``/robustloc/metrics``                    JSON (schema below)     sigma_max, sigma_min, error per
+                                                                  estimate (plots)
+``/robustloc/estimate|plan|diagnostics``  JSON                    the payloads as published
+========================================  ======================  ==============================
+
+The Plan message carries the chosen heading and its score only, not every candidate's:
+the scene shows the chosen heading, not a fan of scored candidates.
+
+Callbacks only enqueue; one thread of the view builds and logs the messages (the scene
+at most every SCENE_PERIOD s), so a slow client or a long path never holds the
+service's worker. ``foxglove-sdk`` is imported when a view starts (``pip install
+'robustloc[foxglove]'``): the daemon runs without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from robustloc.bridges import keys
+from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME, local_to_geodetic
+from robustloc.bridges.messages import Diagnostics, Estimate, Plan
+from robustloc.errors import ConfigError, RobustlocError
+from robustloc.graphs.criteria import covariance_criteria
+
+log = logging.getLogger(__name__)
+
+SCENE = "/robustloc/scene"
+TF = "/tf"
+LOG = "/robustloc/log"
+METRICS = "/robustloc/metrics"
+RAW = {"estimate": "/robustloc/estimate", "plan": "/robustloc/plan", "diagnostics": "/robustloc/diagnostics"}
+WORLD_FRAME = "local_ned"
+DISPLAY_FRAME = "map"
+SCENE_PERIOD = 0.1      # s: the scene is rebuilt at most this often
+MAX_PATH = 5000         # points kept per path (oldest dropped)
+MAX_QUEUE = 1024        # inputs waiting for the view's thread; beyond it an input is dropped and counted
+ELLIPSE_SIGMA = 3.0     # the covariance ellipse drawn: this many standard deviations
+HEALTH_PERIOD = 2.0     # s between health polls of ``robustloc view``
+
+#: JSON Schema of ``/robustloc/metrics`` (one message per estimate)
+METRICS_SCHEMA = {
+    "title": "robustloc.Metrics", "type": "object",
+    "description": "Per estimate: step = the estimator's update, sigma_max/sigma_min = sqrt of the eigenvalues "
+                   "of the source's marginal covariance (m), error = distance estimate-true source (m, only where "
+                   "the truth is known), criterion_value = the latest plan's score.",
+    "required": ["step", "observable"],
+    "properties": {"step": {"type": "integer"}, "observable": {"type": "boolean"},
+                   "sigma_max": {"type": "number"}, "sigma_min": {"type": "number"}, "error": {"type": "number"},
+                   "criterion_value": {"type": "number"}},
+}
+
+
+def vehicle_topic(vehicle: int, what: str) -> str:
+    """``/robustloc/vehicle/<id>/<what>`` (fix, fix_true, camera)."""
+    return f"/robustloc/vehicle/{keys.check_vehicle(vehicle)}/{what}"
+
+
+def covariance_ellipse(center: Any, cov: Any, n_sigma: float = ELLIPSE_SIGMA, n: int = 64) -> np.ndarray:
+    """(n, 2) points of the ``n_sigma`` ellipse of a 2x2 covariance about ``center``, in the
+    covariance's own axis order (closed curve: the first point is not repeated)."""
+    w, v = np.linalg.eigh(np.asarray(cov, dtype=float))
+    t = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    pts = v @ (np.sqrt(np.maximum(w, 0.0))[:, None] * n_sigma * np.vstack([np.cos(t), np.sin(t)]))
+    return np.asarray(center, dtype=float)[None, :] + pts.T
+
+
+def parse_home(text: str) -> tuple[float, float, float]:
+    """``"LAT,LON[,ALT]"`` (degrees, degrees, m) -> a home origin; ConfigError if not."""
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (2, 3) or not all(math.isfinite(p) for p in parts) or not (
+            -90 < parts[0] < 90 and -180 <= parts[1] <= 180):
+        raise ConfigError(f"--foxglove-home must be LAT,LON[,ALT] in degrees (and m), got {text!r}")
+    return parts[0], parts[1], parts[2] if len(parts) == 3 else 0.0
+
+
+def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
+    """``--foxglove PORT``, ``--foxglove-host`` and ``--foxglove-home``."""
+    g = p.add_argument_group("foxglove (live view)")
+    g.add_argument("--foxglove", type=int, metavar="PORT",
+                   help="serve a Foxglove WebSocket on PORT (ws://HOST:PORT in Foxglove; 0: any free port)")
+    g.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                   help="address the Foxglove WebSocket binds (default 127.0.0.1; 0.0.0.0: every interface)")
+    g.add_argument("--foxglove-home", metavar="LAT,LON[,ALT]",
+                   help="geodetic origin of the local frame, for the map's LocationFix "
+                        "(default ArduPilot SITL's home, %s)" % ",".join(map(str, ARDUPILOT_SITL_HOME)))
+
+
+def view_from_args(args: argparse.Namespace, name: str = "robustloc") -> "FoxgloveView | None":
+    """The view of :func:`add_foxglove_arguments`' flags (not started), None without --foxglove."""
+    if getattr(args, "foxglove", None) is None:
+        return None
+    home = ARDUPILOT_SITL_HOME if args.foxglove_home is None else parse_home(args.foxglove_home)
+    return FoxgloveView(args.foxglove, args.foxglove_host, home, name=name)
+
+
+def _ns(wall: float) -> int:
+    return int(wall * 1e9)
+
+
+class FoxgloveView:
+    """The Foxglove WebSocket server and its channels (see the module docstring).
+    ``port`` 0 takes any free port (:attr:`port` says which). A context manager."""
+
+    def __init__(self, port: int, host: str = "127.0.0.1", home: tuple[float, float, float] = ARDUPILOT_SITL_HOME,
+                 name: str = "robustloc") -> None:
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ConfigError(f"--foxglove must be a TCP port 0..65535, got {port!r}")
+        self.host, self.requested_port, self.home, self.name = host, port, tuple(home), name
+        self.port: int | None = None
+        self.dropped = 0
+        self._queue: queue.Queue = queue.Queue(maxsize=MAX_QUEUE)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._server = None
+        self._ch: dict[str, Any] = {}
+        # what the scene is drawn from: rendering history, not the service's state
+        self._believed: dict[int, deque] = {}
+        self._true: dict[int, deque] = {}
+        self._true_source: tuple[float, float] | None = None
+        self._estimate: Estimate | None = None
+        self._plans: dict[int, Plan] = {}
+        self._seen_rejection = -math.inf
+        self._dirty = False
+        self._scene_at = -math.inf
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def start(self) -> "FoxgloveView":
+        try:
+            import foxglove
+        except ImportError as exc:
+            raise ConfigError("--foxglove needs the foxglove-sdk package: pip install 'robustloc[foxglove]'") from exc
+        from foxglove.channels import FrameTransformsChannel, LogChannel, SceneUpdateChannel
+
+        self._fx = foxglove
+        self._ctx = foxglove.Context()
+        try:
+            self._server = foxglove.start_server(name=self.name, host=self.host, port=self.requested_port,
+                                                 context=self._ctx)
+        except (RuntimeError, OSError, ValueError) as exc:
+            raise ConfigError(f"cannot serve Foxglove on {self.host}:{self.requested_port}: {exc}") from exc
+        self.port = self._server.port
+        self._ch = {SCENE: SceneUpdateChannel(SCENE, context=self._ctx),
+                    TF: FrameTransformsChannel(TF, context=self._ctx),
+                    LOG: LogChannel(LOG, context=self._ctx),
+                    METRICS: foxglove.Channel(METRICS, schema=METRICS_SCHEMA, context=self._ctx)}
+        for topic in RAW.values():
+            self._ch[topic] = foxglove.Channel(topic, message_encoding="json", context=self._ctx)
+        self._thread = threading.Thread(target=self._run, name="foxglove-view", daemon=True)
+        self._thread.start()
+        log.info("foxglove view on ws://%s:%d", self.host, self.port)
+        return self
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the thread and the server (idempotent)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+        for ch in self._ch.values():
+            ch.close()
+        self._ch = {}
+
+    def __enter__(self) -> "FoxgloveView":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def has_subscriber(self, topic: str) -> bool:
+        """A client subscribes to ``topic`` (the server has taken the subscription)."""
+        ch = self._ch.get(topic)
+        return ch is not None and ch.has_sinks()
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    # -- inputs (any thread: enqueue only) --------------------------------------------------
+    def _put(self, item: tuple) -> None:
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+
+    def publish(self, topic: str, payload: bytes) -> None:
+        """A payload the service published: ``topic`` "estimate", "plan" or "diagnostics"
+        (the signature of the service's output listeners)."""
+        if topic in RAW:
+            self._put((topic, bytes(payload), time.time()))
+
+    def truth(self, payload: bytes) -> None:
+        """A ``<prefix>/sim/truth`` record (JSON)."""
+        self._put(("truth", bytes(payload), time.time()))
+
+    def camera(self, payload: bytes) -> None:
+        """A ``<prefix>/<vehicle>/camera`` sample (bridges.frames)."""
+        self._put(("camera", bytes(payload), time.time()))
+
+    def log_line(self, level: str, text: str) -> None:
+        """A line for the Log panel; ``level`` "info", "warning" or "error"."""
+        self._put(("log", (level, text), time.time()))
+
+    # -- the view's thread ------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                item = self._queue.get(timeout=SCENE_PERIOD)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                try:
+                    self._handle(*item)
+                except (RobustlocError, ValueError, KeyError, TypeError) as exc:
+                    log.debug("foxglove view: %s input skipped: %s", item[0], exc)
+                except Exception:   # noqa: BLE001 - the view must outlive a bad input; the service goes on
+                    log.exception("foxglove view: %s input failed", item[0])
+            if self._dirty and time.monotonic() - self._scene_at >= SCENE_PERIOD:
+                self._scene_at, self._dirty = time.monotonic(), False
+                try:
+                    self._log_scene(time.time())
+                except Exception:   # noqa: BLE001
+                    log.exception("foxglove view: scene failed")
+
+    def _handle(self, kind: str, payload: Any, wall: float) -> None:
+        if kind in RAW:
+            self._ch[RAW[kind]].log(json.loads(payload), log_time=_ns(wall))
+        if kind == "estimate":
+            self._on_estimate(Estimate.from_bytes(payload), wall)
+        elif kind == "plan":
+            plan = Plan.from_bytes(payload)
+            self._plans[plan.vehicle] = plan
+            self._dirty = True
+        elif kind == "diagnostics":
+            self._on_diagnostics(Diagnostics.from_bytes(payload), wall)
+        elif kind == "truth":
+            self._on_truth(json.loads(payload), wall)
+        elif kind == "camera":
+            self._on_camera(payload, wall)
+        elif kind == "log":
+            self._log(payload[0], payload[1], wall)
+
+    def _log(self, level: str, text: str, wall: float, name: str = "robustloc") -> None:
+        m = self._fx.messages
+        lv = {"info": m.LogLevel.Info, "warning": m.LogLevel.Warning, "error": m.LogLevel.Error}.get(
+            level, m.LogLevel.Info)
+        self._ch[LOG].log(m.Log(timestamp=m.Timestamp.from_epoch_secs(wall), level=lv, message=text, name=name),
+                          log_time=_ns(wall))
+
+    def _channel(self, topic: str, kind: str) -> Any:
+        """A per-vehicle channel, made on first use (advertised to clients then)."""
+        ch = self._ch.get(topic)
+        if ch is None:
+            import foxglove.channels as c
+            ch = self._ch[topic] = {"fix": c.LocationFixChannel, "camera": c.CompressedImageChannel}[kind](
+                topic, context=self._ctx)
+        return ch
+
+    def _fix(self, vehicle: int, what: str, north: float, east: float, wall: float) -> None:
+        m = self._fx.messages
+        lat, lon = local_to_geodetic(north, east, self.home[0], self.home[1])
+        self._channel(vehicle_topic(vehicle, what), "fix").log(
+            m.LocationFix(timestamp=m.Timestamp.from_epoch_secs(wall), frame_id=f"vehicle-{vehicle}",
+                          latitude=lat, longitude=lon, altitude=self.home[2]), log_time=_ns(wall))
+
+    def _on_estimate(self, est: Estimate, wall: float) -> None:
+        old = self._estimate
+        if old is not None and old.observable != est.observable:
+            self._log("info" if est.observable else "warning",
+                      "source observable" if est.observable else f"source not observable: {est.reason}", wall)
+        self._estimate = est
+        for v, pose in est.poses.items():
+            path = self._believed.setdefault(v, deque(maxlen=MAX_PATH))
+            if not path or path[-1] != tuple(pose):
+                path.append(tuple(pose))
+            self._fix(v, "fix", pose[0], pose[1], wall)
+        metrics: dict[str, Any] = {"step": est.step, "observable": est.observable}
+        if est.source_cov is not None:
+            crit = covariance_criteria(est.source_cov)   # e = sigma_max, cond = sigma_min / sigma_max
+            metrics["sigma_max"], metrics["sigma_min"] = float(crit["e"]), float(crit["cond"] * crit["e"])
+        if est.source is not None and self._true_source is not None:
+            metrics["error"] = float(math.dist(est.source, self._true_source))
+        if est.criterion_value is not None:
+            metrics["criterion_value"] = float(est.criterion_value)
+        self._ch[METRICS].log(metrics, log_time=_ns(wall))
+        self._dirty = True
+
+    def _on_diagnostics(self, diag: Diagnostics, wall: float) -> None:
+        for r in diag.last_rejections:
+            if r.time > self._seen_rejection:
+                self._log("warning", f"rejected {r.key}: {r.reason}", r.time, name=diag.component or "service")
+        if diag.last_rejections:
+            self._seen_rejection = max(self._seen_rejection, max(r.time for r in diag.last_rejections))
+
+    def _on_truth(self, rec: dict[str, Any], wall: float) -> None:
+        v = int(rec["vehicle"])
+        if "source" in rec:
+            self._true_source = (float(rec["source"][0]), float(rec["source"][1]))
+        if "x" in rec and "y" in rec:
+            xy = (float(rec["x"]), float(rec["y"]))
+            path = self._true.setdefault(v, deque(maxlen=MAX_PATH))
+            if not path or path[-1] != xy:
+                path.append(xy)
+                self._fix(v, "fix_true", xy[0], xy[1], wall)
+                self._dirty = True
+
+    def _on_camera(self, payload: bytes, wall: float) -> None:
+        from robustloc.bridges.frames import split_frame   # OpenCV's module: only once a camera is seen
+
+        m = self._fx.messages
+        meta, encoding, image = split_frame(payload)
+        self._channel(vehicle_topic(meta.vehicle, "camera"), "camera").log(
+            m.CompressedImage(timestamp=m.Timestamp.from_epoch_secs(wall), frame_id=f"vehicle-{meta.vehicle}/camera",
+                              data=bytes(image), format=encoding), log_time=_ns(wall))
+
+    # -- the scene --------------------------------------------------------------------------
+    def _scale(self) -> float:
+        """A size for markers: 2 % of the drawn extent (paths and source), so a 1 m mission
+        and a 1 km one look alike."""
+        pts = [p[:2] for path in self._believed.values() for p in path] + \
+              [p for path in self._true.values() for p in path]
+        if self._estimate is not None and self._estimate.source is not None:
+            pts.append(self._estimate.source)
+        if self._true_source is not None:
+            pts.append(self._true_source)
+        if len(pts) < 2:
+            return 0.05
+        a = np.asarray(pts, dtype=float)
+        return max(0.02 * float(np.max(np.ptp(a, axis=0))), 1e-3)
+
+    def scene_update(self, wall: float) -> Any:
+        """The SceneUpdate of everything known now (every entity, replacing the last)."""
+        m = self._fx.messages
+        s = self._scale()
+        ts = m.Timestamp.from_epoch_secs(wall)
+
+        def color(r, g, b, a=1.0):
+            return m.Color(r=r, g=g, b=b, a=a)
+
+        def pose(x, y, theta=0.0):
+            return m.Pose(position=m.Vector3(x=float(x), y=float(y), z=0.0),
+                          orientation=m.Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2)))
+
+        def line(points, c, loop=False):
+            return m.LinePrimitive(type=m.LinePrimitiveLineType.LineLoop if loop else m.LinePrimitiveLineType.LineStrip,
+                                   pose=pose(0, 0), thickness=2.0, scale_invariant=True,
+                                   points=[m.Point3(x=float(p[0]), y=float(p[1]), z=0.0) for p in points], color=c)
+
+        def sphere(x, y, c, k=1.0):
+            return m.SpherePrimitive(pose=pose(x, y), size=m.Vector3(x=k * s, y=k * s, z=k * s), color=c)
+
+        def text(x, y, t, c):
+            return m.TextPrimitive(pose=pose(x, y), billboard=True, font_size=14.0, scale_invariant=True,
+                                   color=c, text=t)
+
+        def entity(eid, **prims):
+            return m.SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id=eid, **prims)
+
+        ents = []
+        for v, path in self._believed.items():
+            x, y, th = path[-1]
+            ents.append(entity(f"vehicle-{v}/believed", lines=[line(path, color(0.55, 0.6, 0.7))],
+                               arrows=[m.ArrowPrimitive(pose=pose(x, y, th), shaft_length=2 * s, shaft_diameter=0.3 * s,
+                                                        head_length=s, head_diameter=0.8 * s,
+                                                        color=color(0.55, 0.6, 0.7))],
+                               texts=[text(x, y, f"vehicle {v}", color(1, 1, 1))]))
+        for v, path in self._true.items():
+            ents.append(entity(f"vehicle-{v}/true", lines=[line(path, color(0.2, 0.5, 1.0))],
+                               spheres=[sphere(*path[-1], color(0.2, 0.5, 1.0), 0.6)]))
+        for v, plan in self._plans.items():
+            cur = self._believed.get(v)
+            if not cur:
+                continue
+            x, y, _ = cur[-1]
+            tx, ty = plan.target[0], plan.target[1]
+            length = max(math.hypot(tx - x, ty - y), s)
+            ents.append(entity(f"vehicle-{v}/plan",
+                               arrows=[m.ArrowPrimitive(pose=pose(x, y, plan.heading), shaft_length=length,
+                                                        shaft_diameter=0.15 * s, head_length=0.6 * s,
+                                                        head_diameter=0.5 * s, color=color(1.0, 0.6, 0.1))],
+                               spheres=[sphere(tx, ty, color(1.0, 0.6, 0.1), 0.5)],
+                               texts=[text(tx, ty, f"{plan.criterion} {plan.score:.3g}", color(1.0, 0.6, 0.1))]))
+        est = self._estimate
+        if est is not None and est.source is not None:
+            prims: dict[str, list] = {"spheres": [sphere(*est.source, color(0.1, 0.85, 0.3))],
+                                      "texts": [text(*est.source, "estimate", color(0.1, 0.85, 0.3))]}
+            if est.source_cov is not None:
+                prims["lines"] = [line(covariance_ellipse(est.source, est.source_cov), color(0.1, 0.85, 0.3), True)]
+            ents.append(entity("source/estimate", **prims))
+        if self._true_source is not None:
+            ents.append(entity("source/true", spheres=[sphere(*self._true_source, color(1.0, 0.2, 0.2))],
+                               texts=[text(*self._true_source, "true source", color(1.0, 0.2, 0.2))]))
+        return m.SceneUpdate(entities=ents)
+
+    def _log_scene(self, wall: float) -> None:
+        m = self._fx.messages
+        # ENU display frame <- NED local frame: x and y swapped, z flipped (180 deg about (1, 1, 0)/sqrt 2)
+        h = math.sqrt(0.5)
+        tf = m.FrameTransform(timestamp=m.Timestamp.from_epoch_secs(wall), parent_frame_id=DISPLAY_FRAME,
+                              child_frame_id=WORLD_FRAME, translation=m.Vector3(x=0.0, y=0.0, z=0.0),
+                              rotation=m.Quaternion(x=h, y=h, z=0.0, w=0.0))
+        self._ch[TF].log(m.FrameTransforms(transforms=[tf]), log_time=_ns(wall))
+        self._ch[SCENE].log(self.scene_update(wall), log_time=_ns(wall))
+
+
+
+def subscribe(view: FoxgloveView, session: Any, prefix: str, service: bool = True) -> list[Any]:
+    """Feed ``view`` from Zenoh: the truth records and camera frames of ``prefix`` and, with
+    ``service``, the service's estimate, plan and diagnostics (AdvancedSubscribers: the
+    latest of each at once from the service's cache). The handles, to undeclare."""
+    import zenoh.ext
+
+    subs = [session.declare_subscriber(keys.sim_truth(prefix), lambda s: view.truth(s.payload.to_bytes())),
+            session.declare_subscriber(f"{keys.check_prefix(prefix)}/*/camera",
+                                       lambda s: view.camera(s.payload.to_bytes()))]
+    if service:
+        for topic in RAW:
+            key = {"estimate": keys.estimate, "plan": keys.plan, "diagnostics": keys.diagnostics}[topic](prefix)
+            subs.append(zenoh.ext.declare_advanced_subscriber(
+                session, key, lambda s, topic=topic: view.publish(topic, s.payload.to_bytes()),
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True)))
+    return subs
+
+
+def health_line(session: Any, prefix: str, timeout: float = 1.0) -> tuple[str, str]:
+    """(level, text) of the service's health (``service/health``): "info" when ok,
+    "warning" when degraded or when no service answers."""
+    for reply in session.get(keys.service_queryable(prefix, "health"), timeout=timeout):
+        if reply.ok is not None:
+            h = json.loads(reply.ok.payload.to_bytes())
+            text = (f"service {h.get('status')}: mission {h.get('mission')}, vehicles lost {h.get('vehicles_lost')}, "
+                    f"rebooted {h.get('vehicles_rebooted')}, worker {'alive' if h.get('worker_alive') else 'STUCK'}")
+            return ("info" if h.get("status") == "ok" else "warning"), text
+    return "warning", f"no reply from the service on {keys.service_queryable(prefix, 'health')}"
+
+
+def run_view(session: Any, prefix: str, view: FoxgloveView, stop: threading.Event,
+             on_health: Callable[[str, str], None] | None = None) -> None:
+    """``robustloc view``: feed ``view`` from a running service over ``session`` until
+    ``stop`` is set; the service's health every HEALTH_PERIOD s, logged when it changes."""
+    subs = subscribe(view, session, prefix, service=True)
+    last = None
+    try:
+        while True:
+            level, text = health_line(session, prefix)
+            if text != last:
+                view.log_line(level, text)
+                if on_health is not None:
+                    on_health(level, text)
+                last = text
+            if stop.wait(HEALTH_PERIOD):
+                break
+    finally:
+        for s in subs:
+            s.undeclare()
+
+
+def layout(vehicle: int = 1) -> dict[str, Any]:
+    """The Foxglove layout of these channels (``docs/foxglove-layout.json``, written by
+    ``robustloc view --print-layout``): the 3-D scene in the ``map`` frame, the map of
+    ``vehicle``'s fixes, sigma and error over time, the log, the camera and the raw estimate."""
+    import foxglove.layouts as fl
+
+    scene = fl.ThreeDeePanel(title="scene (map: east-north-up)", config=fl.ThreeDeeConfig(
+        follow_tf=DISPLAY_FRAME, topics={SCENE: fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
+    fix, fix_true = vehicle_topic(vehicle, "fix"), vehicle_topic(vehicle, "fix_true")
+    map_panel = fl.MapPanel(title=f"vehicle {vehicle} on the map", config=fl.MapConfig(
+        follow_topic=fix, zoom_level=20, topic_colors={fix: "#8c99b3", fix_true: "#3380ff"}))
+    plot = fl.PlotPanel(title="sigma and error (m)", config=fl.PlotConfig(
+        paths=[fl.PlotSeries(value=f"{METRICS}.{name}", label=label, enabled=True)
+               for name, label in (("sigma_max", "sigma_max"), ("sigma_min", "sigma_min"),
+                                   ("error", "error (truth)"))],
+        show_legend=True, x_axis_val="timestamp"))
+    log_panel = fl.LogPanel(title="log", config=fl.LogConfig(topic_to_render=LOG))
+    image = fl.ImagePanel(title=f"vehicle {vehicle} camera", config=fl.ImageConfig(
+        image_mode=fl.ImageModeConfig(image_topic=vehicle_topic(vehicle, "camera"))))
+    raw = fl.RawMessagesPanel(title="estimate", config=fl.RawMessagesConfig(topic_path=RAW["estimate"]))
+    right = fl.SplitContainer(direction="column", items=[
+        fl.SplitItem(content=map_panel), fl.SplitItem(content=plot), fl.SplitItem(content=log_panel)])
+    bottom = fl.SplitContainer(direction="row", items=[fl.SplitItem(content=image), fl.SplitItem(content=raw)])
+    left = fl.SplitContainer(direction="column", items=[fl.SplitItem(proportion=3, content=scene),
+                                                        fl.SplitItem(content=bottom)])
+    content = fl.SplitContainer(direction="row", items=[fl.SplitItem(proportion=2, content=left),
+                                                        fl.SplitItem(content=right)])
+    return json.loads(fl.Layout(content=content).to_json())

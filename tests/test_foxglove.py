@@ -1,0 +1,302 @@
+"""The live view in Foxglove over the real ``foxglove-sdk`` WebSocket server, read by a
+client speaking Foxglove's WebSocket protocol (serverInfo, advertise, subscribe, binary
+message data): each channel's payloads decode against the schema the server advertised
+(protobuf FileDescriptorSets for the well-known schemas, JSON Schema for the JSON
+channels) and carry the values the service published."""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import struct
+import threading
+from collections import defaultdict
+from pathlib import Path
+
+import cv2
+import jsonschema
+import numpy as np
+import pytest
+from conftest import wait_until
+from test_service import PAPER, Mission
+
+pytest.importorskip("foxglove")
+websockets_sync = pytest.importorskip("websockets.sync.client")
+from google.protobuf import descriptor_pb2, descriptor_pool, json_format, message_factory  # noqa: E402
+
+from robustloc.bridges import keys  # noqa: E402
+from robustloc.bridges.camera import Equirectangular360  # noqa: E402
+from robustloc.bridges.frames import FrameMeta, encode_frame  # noqa: E402
+from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME, local_to_geodetic  # noqa: E402
+from robustloc.bridges.messages import Estimate  # noqa: E402
+from robustloc.bridges.zenoh_session import ZenohSettings, open_session  # noqa: E402
+from robustloc.errors import ConfigError  # noqa: E402
+from robustloc.service import foxglove as fx  # noqa: E402
+from robustloc.service.daemon import Service  # noqa: E402
+from robustloc.sim.render import render_frame  # noqa: E402
+
+SCHEMAS = Path(__file__).resolve().parents[1] / "docs" / "schemas"
+#: the SDK's name for the ws-protocol (identical to foxglove.websocket.v1, which older clients offer)
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+OP_MESSAGE_DATA = 1
+CAMERA = Equirectangular360(360, 60)
+
+
+class WsClient:
+    """A Foxglove WebSocket client: subscribes to every channel as it is advertised and
+    decodes each binary message-data frame against its channel's advertised schema."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.ws = None
+        self._open = threading.Event()
+        self.server_info: dict | None = None
+        self.channels: dict[int, dict] = {}    # channel id -> advertised channel
+        self.subs: dict[int, int] = {}         # subscription id -> channel id
+        self.messages: dict[str, list] = defaultdict(list)   # topic -> [(log_time ns, decoded)]
+        self.errors: list[str] = []
+        self._decoders: dict[int, object] = {}
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        assert self._open.wait(10), f"no WebSocket connection: {self.errors}"
+
+    def _decoder(self, ch: dict):
+        if ch["encoding"] == "protobuf":
+            fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(ch["schema"]))
+            pool = descriptor_pool.DescriptorPool()
+            for f in fds.file:
+                pool.Add(f)
+            cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(ch["schemaName"]))
+
+            def decode(data: bytes) -> dict:
+                msg = cls()
+                msg.ParseFromString(data)
+                assert msg.SerializeToString() == data or msg.ByteSize() == len(data)
+                return json_format.MessageToDict(msg, preserving_proto_field_name=True)
+            return decode
+        assert ch["encoding"] == "json", ch
+        schema = json.loads(ch["schema"]) if ch.get("schema") else None
+
+        def decode_json(data: bytes) -> dict:
+            obj = json.loads(data)
+            if schema:
+                jsonschema.validate(obj, schema)
+            return obj
+        return decode_json
+
+    def _run(self) -> None:
+        try:
+            with websockets_sync.connect(f"ws://127.0.0.1:{self.port}", subprotocols=SUBPROTOCOLS,
+                                         open_timeout=10) as ws:
+                self.ws = ws
+                self._open.set()
+                self._read(ws)
+        except Exception as exc:  # noqa: BLE001 - the connection closes at the end of the test
+            if "1000" not in str(exc) and "closed" not in str(exc).lower():
+                self.errors.append(repr(exc))
+
+    def _read(self, ws) -> None:
+        for frame in ws:
+            if isinstance(frame, str):
+                msg = json.loads(frame)
+                if msg["op"] == "serverInfo":
+                    self.server_info = msg
+                elif msg["op"] == "advertise":
+                    subs = []
+                    with self._lock:
+                        for ch in msg["channels"]:
+                            self.channels[ch["id"]] = ch
+                            self._decoders[ch["id"]] = self._decoder(ch)
+                            sid = len(self.subs) + 1
+                            self.subs[sid] = ch["id"]
+                            subs.append({"id": sid, "channelId": ch["id"]})
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                continue
+            op, sid, log_time = struct.unpack_from("<BIQ", frame)
+            if op != OP_MESSAGE_DATA:
+                continue
+            with self._lock:
+                cid = self.subs[sid]
+                topic = self.channels[cid]["topic"]
+            try:
+                decoded = self._decoders[cid](frame[13:])
+            except Exception as exc:  # noqa: BLE001 - collected, the test fails on it
+                self.errors.append(f"{topic}: {exc!r}")
+                continue
+            with self._lock:
+                self.messages[topic].append((log_time, decoded))
+
+    def topics(self) -> set[str]:
+        with self._lock:
+            return {ch["topic"] for ch in self.channels.values()}
+
+    def latest(self, topic: str):
+        with self._lock:
+            return self.messages[topic][-1][1] if self.messages[topic] else None
+
+    def close(self) -> None:
+        if self.ws is not None:
+            self.ws.close()
+        self._thread.join(5)
+
+
+def _validate(obj: dict, name: str) -> None:
+    jsonschema.validate(obj, json.loads((SCHEMAS / f"{name}.schema.json").read_text()))
+
+
+def test_serve_hook_streams_every_channel_with_payloads_that_decode(tmp_path):
+    m = Mission(tmp_path, steps=8)
+    view = fx.FoxgloveView(0)
+    client = None
+    try:
+        with view, Service(m.config, session=m.pair.a) as svc:
+            svc.add_listener(view.publish)   # what `serve --foxglove` does
+            subs = fx.subscribe(view, m.pair.b, "robustloc", service=False)   # the truth, where it is known
+            client = WsClient(view.port)
+            initial = (fx.SCENE, fx.TF, fx.LOG, fx.METRICS, *fx.RAW.values())
+            assert wait_until(lambda: all(view.has_subscriber(t) for t in initial), 10), client.topics()
+            report = wait_until(svc.waiting_report, 10)
+            view.log_line("warning", report)   # what the serve loop does with it
+            m.pair.b.put(keys.bearing("robustloc", 1), b"{not json")   # refused: diagnostics, and a log line
+            m.start_sims()
+            assert svc.wait(timeout=60), "mission did not complete"
+            assert wait_until(lambda: len(m.estimates) >= 8, 10)
+            last = m.estimates[-1]
+            assert last.source is not None and last.source_cov is not None, last
+            want = {fx.SCENE, fx.TF, fx.LOG, fx.METRICS, *fx.RAW.values(), fx.vehicle_topic(1, "fix"),
+                    fx.vehicle_topic(1, "fix_true")}
+
+            def settled():
+                got = {t for t in want if client.messages[t]}
+                est = client.latest(fx.RAW["estimate"])
+                return got == want and est is not None and est["step"] == last.step
+            assert wait_until(settled, 15), (want - {t for t in want if client.messages[t]}, client.errors)
+            for s in subs:
+                s.undeclare()
+        m.stop_sims()
+    finally:
+        if client is not None:
+            client.close()
+        m.close()
+    assert not client.errors, client.errors
+    assert client.server_info["name"] == "robustloc"
+    ch = {c["topic"]: c for c in client.channels.values()}
+    assert ch[fx.SCENE]["schemaName"] == "foxglove.SceneUpdate" and ch[fx.SCENE]["encoding"] == "protobuf"
+    assert ch[fx.vehicle_topic(1, "fix")]["schemaName"] == "foxglove.LocationFix"
+    assert ch[fx.LOG]["schemaName"] == "foxglove.Log" and ch[fx.TF]["schemaName"] == "foxglove.FrameTransforms"
+
+    # the JSON channels: the payloads as published, valid against docs/schemas
+    est = client.latest(fx.RAW["estimate"])
+    _validate(est, "estimate")
+    assert Estimate.from_dict(est) == last
+    _validate(client.latest(fx.RAW["plan"]), "plan")
+    _validate(client.latest(fx.RAW["diagnostics"]), "diagnostics")
+
+    # metrics: sigma of the last estimate's covariance, error against the true source
+    metrics = client.latest(fx.METRICS)
+    lam = np.linalg.eigvalsh(np.asarray(last.source_cov))
+    assert metrics["step"] == last.step and metrics["observable"] is last.observable
+    assert metrics["sigma_max"] == pytest.approx(math.sqrt(lam[1]), rel=1e-9)
+    assert metrics["sigma_min"] == pytest.approx(math.sqrt(lam[0]), rel=1e-6)
+    assert metrics["error"] == pytest.approx(math.dist(last.source, PAPER.source), rel=1e-9)
+
+    # the scene: the estimate and its ellipse where the service put them, in the NED frame
+    scene = client.latest(fx.SCENE)
+    ents = {e["id"]: e for e in scene["entities"]}
+    assert {"source/estimate", "source/true", "vehicle-1/believed", "vehicle-1/true"} <= set(ents)
+    src = ents["source/estimate"]
+    assert src["frame_id"] == fx.WORLD_FRAME
+    pos = src["spheres"][0]["pose"]["position"]
+    assert (pos.get("x", 0.0), pos.get("y", 0.0)) == pytest.approx(last.source, abs=1e-12)
+    ell = np.array([[p.get("x", 0.0), p.get("y", 0.0)] for p in src["lines"][0]["points"]])
+    d = ell - np.asarray(last.source)
+    maha = np.einsum("ij,jk,ik->i", d, np.linalg.inv(np.asarray(last.source_cov)), d)
+    assert maha == pytest.approx(fx.ELLIPSE_SIGMA ** 2, rel=1e-6)   # every point on the 3-sigma ellipse
+    believed = ents["vehicle-1/believed"]["lines"][0]["points"]
+    assert (believed[-1].get("x", 0.0), believed[-1].get("y", 0.0)) == pytest.approx(last.poses[1][:2], abs=1e-12)
+    assert len(ents["vehicle-1/true"]["lines"][0]["points"]) > 5
+    tf = client.latest(fx.TF)["transforms"][0]
+    assert (tf["parent_frame_id"], tf["child_frame_id"]) == (fx.DISPLAY_FRAME, fx.WORLD_FRAME)
+
+    # the map: the estimated position through the home origin
+    fix = client.latest(fx.vehicle_topic(1, "fix"))
+    lat, lon = local_to_geodetic(last.poses[1][0], last.poses[1][1], *ARDUPILOT_SITL_HOME[:2])
+    assert (fix["latitude"], fix["longitude"]) == pytest.approx((lat, lon), abs=1e-12)
+
+    # the log: the waiting line
+    logs = [msg for _t, msg in client.messages[fx.LOG]]
+    assert any("waiting for the heartbeat of vehicle 1" in msg["message"] and msg["level"] == "WARNING"
+               for msg in logs), logs
+    assert any(msg["message"].startswith("rejected bearing") for msg in logs), logs
+
+
+def test_view_over_zenoh_forwards_camera_frames_and_health(tmp_path):
+    """``robustloc view``'s loop on a session of its own: the service's outputs from Zenoh
+    (the latest at once from its cache, the mission being over), camera frames as
+    CompressedImage and the service's health in the log."""
+    m = Mission(tmp_path, steps=3)
+    rng = np.random.default_rng(0)
+    frame = encode_frame(render_frame(0.3, CAMERA, rng), FrameMeta(time=1.0, vehicle=2, camera=CAMERA, seq=1))
+    # a camera, as the SITL publishes it, on the session the operator connects to (peers do not forward)
+    camera = m.pair.a.declare_publisher(keys.camera("robustloc", 2))
+    stop = threading.Event()
+    view = fx.FoxgloveView(0, name="robustloc view")
+    client = None
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            m.start_sims()
+            assert svc.wait(timeout=60), "mission did not complete"
+            assert wait_until(lambda: len(m.estimates) >= 3, 10)
+            # the operator's process: its own session, connected to the service's
+            with open_session(ZenohSettings(connect=(m.pair.endpoint,))) as operator, view:
+                client = WsClient(view.port)
+                assert wait_until(lambda: view.has_subscriber(fx.LOG), 10), client.topics()
+                runner = threading.Thread(target=fx.run_view, args=(operator, "robustloc", view, stop), daemon=True)
+                runner.start()
+                topic = fx.vehicle_topic(2, "camera")
+
+                def received():   # the camera channel is advertised at the first frame, then subscribed
+                    camera.put(frame)
+                    return client.messages[topic] and client.messages[fx.RAW["estimate"]] and client.messages[fx.LOG]
+                assert wait_until(received, 30, interval=0.05), (client.topics(), {k: len(v) for k, v in client.messages.items()}, client.errors, view.dropped)
+                stop.set()
+                runner.join(10)
+        m.stop_sims()
+    finally:
+        stop.set()
+        if client is not None:
+            client.close()
+        m.close()
+    assert not client.errors, client.errors
+    assert Estimate.from_dict(client.latest(fx.RAW["estimate"])) == m.estimates[-1]   # from the cache
+    img = client.latest(topic)
+    assert img["format"] in ("jpeg", "png") and img["frame_id"] == "vehicle-2/camera"
+    pixels = cv2.imdecode(np.frombuffer(base64.b64decode(img["data"]), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert pixels is not None and pixels.shape[:2] == (CAMERA.height, CAMERA.width)
+    logs = [msg["message"] for _t, msg in client.messages[fx.LOG]]
+    assert any(line.startswith("service ok: mission completed") for line in logs), logs
+
+
+def test_bad_flags_are_one_line_errors():
+    with pytest.raises(ConfigError, match="LAT,LON"):
+        fx.parse_home("north")
+    with pytest.raises(ConfigError, match="LAT,LON"):
+        fx.parse_home("91,0")
+    with pytest.raises(ConfigError, match="TCP port"):
+        fx.FoxgloveView(70000)
+    with fx.FoxgloveView(0) as a:
+        with pytest.raises(ConfigError, match="cannot serve Foxglove"):
+            fx.FoxgloveView(a.port).start()
+
+
+def test_shipped_layout_is_current_and_names_the_views_topics():
+    shipped = json.loads((Path(__file__).resolve().parents[1] / "docs" / "foxglove-layout.json").read_text())
+    assert shipped == fx.layout(), "regenerate: robustloc view --print-layout > docs/foxglove-layout.json"
+    text = json.dumps(shipped)
+    for topic in (fx.SCENE, fx.METRICS, fx.LOG, fx.RAW["estimate"], fx.vehicle_topic(1, "fix"),
+                  fx.vehicle_topic(1, "camera")):
+        assert f'"{topic}' in text, topic
+    for field in ("sigma_max", "sigma_min", "error"):
+        assert field in fx.METRICS_SCHEMA["properties"] and f"{fx.METRICS}.{field}" in text
