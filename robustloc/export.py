@@ -1,7 +1,9 @@
-"""``robustloc export JOURNAL --format csv|mcap --out FILE``: a journal in formats other
+"""``robustloc export JOURNAL --format csv|mcap|tum --out FILE``: a journal in formats other
 tools read (docs/deployment.md#logs).
 
 - ``csv``: one row per estimator update (:mod:`robustloc.service.export`).
+- ``tum``: TUM trajectories (evo, the TUM RGB-D tools), one file per vehicle and one of
+  the source estimate, beside FILE (:func:`robustloc.service.export.write_tum`).
 - ``mcap``: for Foxglove and the ``mcap`` tools; JSON messages, each channel with its
   JSON Schema (``jsonschema`` encoding, the schemas of ``docs/schemas/``), log time = the
   wall time the journal recorded: ``/estimate`` (the replayed estimates, as the service
@@ -20,9 +22,9 @@ from robustloc.bridges.messages import SCHEMA_VERSION
 from robustloc.errors import ConfigError
 from robustloc.schemas import DIALECT, all_schemas
 from robustloc.service.core import estimate_message
-from robustloc.service.export import estimate_rows, replay_journal, write_csv
+from robustloc.service.export import estimate_rows, replay_journal, write_csv, write_tum
 
-FORMATS = ("csv", "mcap")
+FORMATS = ("csv", "mcap", "tum")
 
 #: the journal's odometry event (service/vehicles.py), as the /odometry channel carries it
 ODOMETRY_SCHEMA = {
@@ -37,10 +39,12 @@ ODOMETRY_SCHEMA = {
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("export", help="a journal as CSV (estimates) or MCAP (estimates, bearings, plans, odometry)")
+    p = sub.add_parser("export", help="a journal as CSV (estimates), MCAP (estimates, bearings, plans, odometry) "
+                                      "or TUM trajectories (each vehicle, the source)")
     p.add_argument("journal", help="journal file written by serve/demo")
-    p.add_argument("--format", choices=FORMATS, required=True, help="csv or mcap")
-    p.add_argument("--out", required=True, help="file to write")
+    p.add_argument("--format", choices=FORMATS, required=True, help="csv, mcap or tum")
+    p.add_argument("--out", required=True, help="file to write (tum: FILE-vehicle-<id>.tum and FILE-source.tum "
+                                                "beside it, for --out FILE.tum)")
     p.add_argument("--config", help="service TOML file the journal was written with (noise model)")
     p.set_defaults(func=run)
 
@@ -49,6 +53,9 @@ def run(args: argparse.Namespace) -> int:
     events, timed = replay_journal(args.journal, args.config)
     if args.format == "csv":
         write_csv(args.out, *estimate_rows(timed))
+    elif args.format == "tum":
+        for path in write_tum(args.out, timed):
+            print(path)
     else:
         write_mcap(args.out, events, timed)
     print(f"{args.out}: {len(timed)} estimates from {len(events)} journal events")

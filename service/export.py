@@ -1,5 +1,5 @@
 """Estimates of a journal as a table (``robustloc export JOURNAL --format csv``), for
-spreadsheets, pandas and plotting tools.
+spreadsheets, pandas and plotting tools, and as TUM trajectories (``--format tum``).
 
 One row per estimator update, from the replay (the same estimates the live run
 published): the journal's wall time of the update, the source and its full 2x2 marginal
@@ -12,6 +12,7 @@ observable, no pose before a vehicle's first).
 from __future__ import annotations
 
 import csv
+import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -71,3 +72,61 @@ def write_csv(path: str | Path, header: Sequence[str], rows: Iterable[Sequence[A
             w.writerows(rows)
     except OSError as exc:
         raise ConfigError(f"cannot write {path}: {exc}") from exc
+
+
+def yaw_quaternion(theta: float) -> tuple[float, float, float, float]:
+    """(qx, qy, qz, qw) of a rotation by ``theta`` rad about the frame's z axis (in
+    LOCAL_NED, z down: from +x north toward +y east, the heading convention)."""
+    return 0.0, 0.0, math.sin(theta / 2.0), math.cos(theta / 2.0)
+
+
+def tum_trajectories(timed: Sequence[tuple[float | None, EstimateSnapshot]]
+                     ) -> dict[str, list[tuple[float, ...]]]:
+    """TUM rows ``(t, tx, ty, tz, qx, qy, qz, qw)`` of replayed ``(wall, snapshot)`` pairs:
+    ``"vehicle-<id>"`` the estimated pose of each vehicle at every update, ``"source"`` the
+    source estimate (identity orientation) at every update that has one. t: the journal's
+    wall time of the update, s since the epoch; positions m in LOCAL_NED (x north, y east,
+    z 0). Timestamps strictly increase: an update journaled at the same wall time as the
+    previous one replaces it."""
+    out: dict[str, list[tuple[float, ...]]] = {}
+
+    def add(name: str, row: tuple[float, ...]) -> None:
+        rows = out.setdefault(name, [])
+        if rows and rows[-1][0] >= row[0]:
+            rows.pop()
+        rows.append(row)
+
+    for wall, s in timed:
+        if wall is None:
+            continue
+        for v in sorted(s.poses):
+            x, y, theta = (float(c) for c in s.poses[v])
+            add(f"vehicle-{v}", (float(wall), x, y, 0.0, *yaw_quaternion(theta)))
+        if s.source is not None:
+            add("source", (float(wall), float(s.source[0]), float(s.source[1]), 0.0, 0.0, 0.0, 0.0, 1.0))
+    return out
+
+
+def tum_paths(out: str | Path, names: Iterable[str]) -> dict[str, Path]:
+    """Where each trajectory of ``--out FILE`` goes: ``<stem>-<name><suffix>`` beside FILE
+    (``traj.tum`` -> ``traj-vehicle-1.tum``, ``traj-source.tum``)."""
+    p = Path(out)
+    return {n: p.with_name(f"{p.stem}-{n}{p.suffix or '.tum'}") for n in names}
+
+
+def write_tum(out: str | Path, timed: Sequence[tuple[float | None, EstimateSnapshot]]) -> list[Path]:
+    """Write the TUM trajectories (:func:`tum_trajectories`) of ``timed`` next to ``out``
+    (:func:`tum_paths`), one ``timestamp tx ty tz qx qy qz qw`` line per pose, with a
+    ``#`` header line; the paths written."""
+    trajectories = tum_trajectories(timed)
+    written = []
+    for name, path in tum_paths(out, trajectories).items():
+        try:
+            with path.open("w") as fh:
+                fh.write("# timestamp tx ty tz qx qy qz qw\n")
+                for row in trajectories[name]:
+                    fh.write(f"{row[0]:.6f} " + " ".join(repr(c) for c in row[1:]) + "\n")
+        except OSError as exc:
+            raise ConfigError(f"cannot write {path}: {exc}") from exc
+        written.append(path)
+    return written

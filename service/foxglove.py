@@ -62,6 +62,7 @@ from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME, local_to_geodetic
 from robustloc.bridges.messages import Diagnostics, Estimate, Plan
 from robustloc.errors import ConfigError, RobustlocError
 from robustloc.graphs.criteria import covariance_criteria
+from robustloc.service.export import yaw_quaternion
 
 log = logging.getLogger(__name__)
 
@@ -384,8 +385,9 @@ class FoxgloveView:
             return m.Color(r=r, g=g, b=b, a=a)
 
         def pose(x, y, theta=0.0):
+            qx, qy, qz, qw = yaw_quaternion(theta)
             return m.Pose(position=m.Vector3(x=float(x), y=float(y), z=0.0),
-                          orientation=m.Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2)))
+                          orientation=m.Quaternion(x=qx, y=qy, z=qz, w=qw))
 
         def line(points, c, loop=False):
             return m.LinePrimitive(type=m.LinePrimitiveLineType.LineLoop if loop else m.LinePrimitiveLineType.LineStrip,

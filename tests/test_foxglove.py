@@ -168,10 +168,19 @@ def test_serve_hook_streams_every_channel_with_payloads_that_decode(tmp_path):
             want = {fx.SCENE, fx.TF, fx.LOG, fx.METRICS, *fx.RAW.values(), fx.vehicle_topic(1, "fix"),
                     fx.vehicle_topic(1, "fix_true")}
 
-            def settled():
+            def scene_source():
+                scene = client.latest(fx.SCENE)
+                ents = {} if scene is None else {e["id"]: e for e in scene["entities"]}
+                if "source/estimate" not in ents:
+                    return None
+                pos = ents["source/estimate"]["spheres"][0]["pose"]["position"]
+                return pos.get("x", 0.0), pos.get("y", 0.0)
+
+            def settled():   # every channel heard, and the scene drawn after the last estimate
                 got = {t for t in want if client.messages[t]}
                 est = client.latest(fx.RAW["estimate"])
-                return got == want and est is not None and est["step"] == last.step
+                return got == want and est is not None and est["step"] == last.step and \
+                    scene_source() == pytest.approx(last.source, abs=1e-12)
             assert wait_until(settled, 15), (want - {t for t in want if client.messages[t]}, client.errors)
             for s in subs:
                 s.undeclare()

@@ -1,0 +1,63 @@
+"""``robustloc export JOURNAL --format tum``: one TUM trajectory per vehicle and one of the
+source, with the poses and source estimates the live run published."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from conftest import wait_until
+from test_service import Mission
+
+from robustloc.cli import main
+from robustloc.graphs.estimator import EstimateSnapshot
+from robustloc.service.daemon import Service
+from robustloc.service.export import tum_paths, tum_trajectories, yaw_quaternion
+
+
+def read_tum(path) -> np.ndarray:
+    """A TUM file as an (N, 8) array, the format's own way: whitespace-separated, # comments."""
+    return np.loadtxt(path, comments="#", ndmin=2)
+
+
+def test_export_tum_writes_each_vehicle_and_the_source(tmp_path, capsys):
+    m = Mission(tmp_path, steps=5)
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            m.start_sims()
+            assert svc.wait(timeout=60), "mission did not complete"
+            assert wait_until(lambda: len(m.estimates) >= 5, 5)
+        m.stop_sims()
+    finally:
+        m.close()
+    out = tmp_path / "traj.tum"
+    assert main(["export", str(tmp_path / "journal.db"), "--format", "tum", "--out", str(out)]) == 0
+    paths = tum_paths(out, ("vehicle-1", "source"))
+    assert capsys.readouterr().out.splitlines()[:2] == [str(paths["vehicle-1"]), str(paths["source"])]
+    veh, src = read_tum(paths["vehicle-1"]), read_tum(paths["source"])
+    assert veh.shape[1] == 8 and src.shape[1] == 8
+    for traj in (veh, src):
+        assert np.all(np.diff(traj[:, 0]) > 0) and traj[0, 0] > 1.7e9   # strictly increasing Unix times
+        assert np.allclose(np.linalg.norm(traj[:, 4:8], axis=1), 1.0)   # unit quaternions
+        assert np.all(traj[:, 3] == 0.0)
+    # the last row: the pose and the source of the last estimate the service published
+    last = m.estimates[-1]
+    x, y, theta = last.poses[1]
+    assert tuple(veh[-1, 1:3]) == pytest.approx((x, y), abs=1e-12)
+    qz, qw = veh[-1, 6], veh[-1, 7]
+    assert math.remainder(2 * math.atan2(qz, qw) - theta, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+    assert tuple(src[-1, 1:3]) == pytest.approx(last.source, abs=1e-12)
+    # one row per update with a pose (the updates of a mission have distinct wall times)
+    assert len(veh) == len({e.step for e in m.estimates if 1 in e.poses})
+
+
+def test_tum_rows_keep_time_strictly_increasing():
+    def snap(step, x):
+        return EstimateSnapshot(step=step, source=None, source_cov=None, poses={2: (x, 0.0, 0.5)},
+                                observable=False, reason="", bearings=step, update_ms=0.0)
+    rows = tum_trajectories([(10.0, snap(1, 0.0)), (10.0, snap(2, 1.0)), (None, snap(3, 2.0)), (11.0, snap(4, 3.0))])
+    assert list(rows) == ["vehicle-2"]
+    assert [(r[0], r[1]) for r in rows["vehicle-2"]] == [(10.0, 1.0), (11.0, 3.0)]   # the later of two at t=10
+    assert rows["vehicle-2"][0][4:] == yaw_quaternion(0.5)
+    assert tum_paths("/x/run", ["source"])["source"].name == "run-source.tum"
