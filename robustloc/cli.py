@@ -18,7 +18,7 @@ from robustloc.errors import RobustlocError
 # subcommand modules, in the order they are listed by --help
 COMMAND_MODULES = (
     "robustloc.demo",          # demo
-    "robustloc.service.cli",   # serve, replay
+    "robustloc.service.cli",   # serve, replay, router, view
     "robustloc.sim.cli",       # sim
     "robustloc.sim.compare",   # compare
     "robustloc.bridges.cli",   # bridge udp, bridge vision

@@ -1,8 +1,9 @@
-"""``robustloc serve``, ``robustloc replay`` and ``robustloc view``."""
+"""``robustloc serve``, ``replay``, ``view`` and ``router``."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import signal
@@ -11,7 +12,13 @@ import time
 from typing import Any
 
 from robustloc.bridges import keys
-from robustloc.bridges.zenoh_session import add_zenoh_arguments, describe, open_session, settings_from_args
+from robustloc.bridges.zenoh_session import (
+    add_zenoh_arguments,
+    describe,
+    make_config,
+    open_session,
+    settings_from_args,
+)
 from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service import sdnotify
 from robustloc.service.config import load_config
@@ -61,6 +68,12 @@ def register(sub: Any) -> None:
     add_zenoh_arguments(p)
     add_foxglove_arguments(p)
     p.set_defaults(func=run_serve)
+
+    r = sub.add_parser("router", help="a Zenoh router (zenohd's runtime, for hosts without zenohd)")
+    r.add_argument("--config", dest="zenoh_config", metavar="FILE",
+                   help="zenoh JSON5 config in router mode (service/examples/zenoh-router.json5)")
+    add_zenoh_arguments(r)
+    r.set_defaults(func=run_router)
 
     v = sub.add_parser("view", help="live view in Foxglove of a running service (subscribes over Zenoh)")
     v.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="Zenoh key prefix (default robustloc)")
@@ -160,6 +173,27 @@ def _stop_on_signals() -> tuple[threading.Event, dict]:
 def _restore_signals(old: dict) -> None:
     for s, h in old.items():
         signal.signal(s, h)
+
+
+def run_router(args: argparse.Namespace) -> int:
+    """A zenoh session in router mode until SIGTERM/SIGINT; every WAIT_REPORT s (at -v)
+    how many routers, peers and clients it has."""
+    settings = settings_from_args(args)
+    if settings.config_file is None:
+        settings = dataclasses.replace(settings, mode="router")
+    elif json.loads(make_config(settings).get_json("mode")) != "router":
+        raise ConfigError(f"{settings.config_file}: mode must be \"router\" for robustloc router")
+    with open_session(settings) as session:
+        print(f"robustloc router: zenoh {describe(settings)}; zid {session.zid()}", flush=True)
+        stop, old = _stop_on_signals()
+        try:
+            while not stop.wait(WAIT_REPORT):
+                log.info("router %s: %d router(s), %d peer(s) linked", session.zid(),
+                         len(list(session.info.routers_zid())), len(list(session.info.peers_zid())))
+        finally:
+            _restore_signals(old)
+    print("robustloc router: stopped", flush=True)
+    return 0
 
 
 def run_view_command(args: argparse.Namespace) -> int:
