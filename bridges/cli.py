@@ -12,14 +12,16 @@ import logging
 import signal
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from robustloc.bridges import keys
 from robustloc.bridges.router import ENDPOINT_ROLES, UdpRouter
 from robustloc.bridges.signing import PayloadKeys
-from robustloc.bridges.vision import VisionBridge, VisionSettings
 from robustloc.bridges.zenoh_session import add_zenoh_arguments, open_session, settings_from_args
-from robustloc.errors import InputError
+from robustloc.errors import ConfigError, InputError
+
+if TYPE_CHECKING:
+    from robustloc.bridges.vision import VisionBridge
 
 logger = logging.getLogger(__name__)
 
@@ -96,6 +98,11 @@ def run_udp(args: argparse.Namespace, stop: threading.Event | None = None,
 def run_vision(args: argparse.Namespace, stop: threading.Event | None = None,
                on_ready: Callable[[VisionBridge], None] | None = None) -> int:
     """Run the vision bridge until a signal, ``stop`` or ``--duration``; print its counters."""
+    try:
+        from robustloc.bridges.vision import VisionBridge, VisionSettings
+    except ModuleNotFoundError as exc:
+        raise ConfigError(f"bridge vision needs {exc.name}: pip install 'robustloc[vision]'") from exc
+
     if args.duration < 0:
         raise InputError("--duration must be >= 0 s")
     settings = VisionSettings(threshold=args.threshold, min_area=args.min_area, sigma_px=args.sigma_px,

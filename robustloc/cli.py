@@ -13,19 +13,36 @@ import logging
 import sys
 
 from robustloc import __version__
-from robustloc.errors import RobustlocError
+from robustloc.errors import ConfigError, RobustlocError
 
-# subcommand modules, in the order they are listed by --help
+#: subcommand modules, in the order they are listed by --help: (module, its commands, the
+#: extra that installs what it imports beyond the daemon's dependencies)
 COMMAND_MODULES = (
-    "robustloc.demo",          # demo
-    "robustloc.service.cli",   # serve, replay, router, view
-    "robustloc.sim.cli",       # sim
-    "robustloc.sim.compare",   # compare
-    "robustloc.bridges.cli",   # bridge udp, bridge vision
-    "robustloc.client",        # client
-    "robustloc.export",        # export
-    "robustloc.schemas",       # schemas
+    ("robustloc.demo", ("demo",), "demo"),
+    ("robustloc.service.cli", ("serve", "replay", "router", "view"), None),
+    ("robustloc.sim.cli", ("sim",), "demo"),
+    ("robustloc.sim.compare", ("compare",), "demo"),
+    ("robustloc.bridges.cli", ("bridge",), "vision"),
+    ("robustloc.client", ("client",), None),
+    ("robustloc.export", ("export",), None),
+    ("robustloc.schemas", ("schemas",), "demo"),
 )
+#: third-party modules of the extras: a command that needs a missing one says which extra to install
+OPTIONAL_MODULES = {"cv2": "vision", "matplotlib": "demo", "tqdm": "demo"}
+
+
+def _not_installed(sub, commands: tuple[str, ...], extra: str, missing: str) -> None:
+    """Register ``commands`` as ones that only say what to install."""
+    why = f"needs {missing}: pip install 'robustloc[{extra}]'"
+
+    def refuse(args: argparse.Namespace) -> int:
+        raise ConfigError(why)
+
+    for cmd in commands:
+        # no option prefix: every argument (flags too) is taken as text, then refused
+        p = sub.add_parser(cmd, help=f"(not installed: {why})", add_help=False, prefix_chars="\0")
+        p.add_argument("rest", nargs="*")
+        p.set_defaults(func=refuse)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,8 +51,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"robustloc {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    for name, commands, extra in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            top = (exc.name or "").split(".")[0]
+            if top not in OPTIONAL_MODULES:
+                raise
+            _not_installed(sub, commands, extra or OPTIONAL_MODULES[top], top)
+            continue
+        module.register(sub)
     return parser
 
 

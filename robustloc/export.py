@@ -20,7 +20,8 @@ from typing import Any
 
 from robustloc.bridges.messages import SCHEMA_VERSION
 from robustloc.errors import ConfigError
-from robustloc.schemas import DIALECT, all_schemas
+from robustloc.bridges import messages as m
+from robustloc.schemas import DIALECT, message_schema
 from robustloc.service.core import estimate_message
 from robustloc.service.export import estimate_rows, replay_journal, write_csv, write_tum
 
@@ -83,7 +84,7 @@ def write_mcap(path: str | Path, events: list, timed: list) -> None:
         from mcap.writer import Writer
     except ImportError as exc:
         raise ConfigError("export --format mcap needs the mcap package: pip install 'robustloc[export]'") from exc
-    schemas = {name.removesuffix(".schema.json"): s for name, s in all_schemas().items()}
+    schemas = {topic: message_schema(m.MESSAGE_TYPES[topic]) for topic in ("estimate", "bearing", "plan")}
     schemas["odometry"] = ODOMETRY_SCHEMA
     try:
         with Path(path).open("wb") as fh:

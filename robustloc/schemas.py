@@ -6,7 +6,8 @@ The message schemas are generated from the frozen dataclasses of
 :mod:`robustloc.bridges.messages` (field names, types, which are required) plus the
 ranges and choices their constructors check (:data:`FIELD_RULES`, from the same
 constants). The truth record and the service's replies are plain JSON objects; their
-schemas live beside the code that writes them (:data:`robustloc.sim.rover.TRUTH_SCHEMA`,
+schemas live beside the code that writes them (:data:`robustloc.sim.rover.TRUTH_SCHEMA`, imported
+when needed so that the message schemas load without the simulator,
 :data:`robustloc.service.api.REPLY_SCHEMAS`).
 """
 
@@ -25,7 +26,6 @@ from typing import Any
 from robustloc.bridges import messages as m
 from robustloc.errors import ConfigError
 from robustloc.service.api import REPLY_SCHEMAS
-from robustloc.sim.rover import TRUTH_SCHEMA
 
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
@@ -104,6 +104,12 @@ def message_schema(cls: type) -> dict[str, Any]:
 
 def all_schemas() -> dict[str, dict[str, Any]]:
     """File name -> schema, for every JSON payload (message types, truth, service replies)."""
+    try:
+        from robustloc.sim.rover import TRUTH_SCHEMA
+    except ModuleNotFoundError as exc:   # the simulator's camera: the demo extra
+        raise ConfigError(f"the truth schema needs the simulator, which needs {exc.name}: "
+                          "pip install 'robustloc[demo]'") from exc
+
     out = {f"{name}.schema.json": message_schema(cls) for name, cls in m.MESSAGE_TYPES.items()}
     plain = {"truth": TRUTH_SCHEMA, **{f"service-{n}": s for n, s in REPLY_SCHEMAS.items()}}
     for name, schema in plain.items():
