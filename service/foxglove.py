@@ -130,7 +130,7 @@ def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
                         "(default ArduPilot SITL's home, %s)" % ",".join(map(str, ARDUPILOT_SITL_HOME)))
 
 
-def view_from_args(args: argparse.Namespace, name: str = "robustloc") -> "FoxgloveView | None":
+def view_from_args(args: argparse.Namespace, name: str = "robustloc") -> FoxgloveView | None:
     """The view of :func:`add_foxglove_arguments`' flags (not started), None without --foxglove."""
     if getattr(args, "foxglove", None) is None:
         return None
@@ -169,7 +169,7 @@ class FoxgloveView:
         self._scene_at = -math.inf
 
     # -- lifecycle ------------------------------------------------------------------------
-    def start(self) -> "FoxgloveView":
+    def start(self) -> FoxgloveView:
         try:
             import foxglove
         except ImportError as exc:
@@ -208,7 +208,7 @@ class FoxgloveView:
             ch.close()
         self._ch = {}
 
-    def __enter__(self) -> "FoxgloveView":
+    def __enter__(self) -> FoxgloveView:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -260,13 +260,13 @@ class FoxgloveView:
                     self._handle(*item)
                 except (RobustlocError, ValueError, KeyError, TypeError) as exc:
                     log.debug("foxglove view: %s input skipped: %s", item[0], exc)
-                except Exception:   # noqa: BLE001 - the view must outlive a bad input; the service goes on
+                except Exception:   # the view outlives a bad input, and the service never waits for it
                     log.exception("foxglove view: %s input failed", item[0])
             if self._dirty and time.monotonic() - self._scene_at >= SCENE_PERIOD:
                 self._scene_at, self._dirty = time.monotonic(), False
                 try:
                     self._log_scene(time.time())
-                except Exception:   # noqa: BLE001
+                except Exception:   # as above: the next input redraws it
                     log.exception("foxglove view: scene failed")
 
     def _handle(self, kind: str, payload: Any, wall: float) -> None:
@@ -352,7 +352,7 @@ class FoxgloveView:
                 self._dirty = True
 
     def _on_camera(self, payload: bytes, wall: float) -> None:
-        from robustloc.bridges.frames import split_frame   # OpenCV's module: only once a camera is seen
+        from robustloc.bridges.frames import split_frame  # OpenCV's module: only once a camera is seen
 
         m = self._fx.messages
         meta, encoding, image = split_frame(payload)

@@ -23,18 +23,18 @@ from test_service import PAPER, Mission
 
 pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")
-from google.protobuf import descriptor_pb2, descriptor_pool, json_format, message_factory  # noqa: E402
+from google.protobuf import descriptor_pb2, descriptor_pool, json_format, message_factory
 
-from robustloc.bridges import keys  # noqa: E402
-from robustloc.bridges.camera import Equirectangular360  # noqa: E402
-from robustloc.bridges.frames import FrameMeta, encode_frame  # noqa: E402
-from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME, local_to_geodetic  # noqa: E402
-from robustloc.bridges.messages import Estimate  # noqa: E402
-from robustloc.bridges.zenoh_session import ZenohSettings, open_session  # noqa: E402
-from robustloc.errors import ConfigError  # noqa: E402
-from robustloc.service import foxglove as fx  # noqa: E402
-from robustloc.service.daemon import Service  # noqa: E402
-from robustloc.sim.render import render_frame  # noqa: E402
+from robustloc.bridges import keys
+from robustloc.bridges.camera import Equirectangular360
+from robustloc.bridges.frames import FrameMeta, encode_frame
+from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME, local_to_geodetic
+from robustloc.bridges.messages import Estimate
+from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.errors import ConfigError
+from robustloc.service import foxglove as fx
+from robustloc.service.daemon import Service
+from robustloc.sim.render import render_frame
 
 SCHEMAS = Path(__file__).resolve().parents[1] / "docs" / "schemas"
 #: the SDK's name for the ws-protocol (identical to foxglove.websocket.v1, which older clients offer)
@@ -295,9 +295,8 @@ def test_bad_flags_are_one_line_errors():
         fx.parse_home("91,0")
     with pytest.raises(ConfigError, match="TCP port"):
         fx.FoxgloveView(70000)
-    with fx.FoxgloveView(0) as a:
-        with pytest.raises(ConfigError, match="cannot serve Foxglove"):
-            fx.FoxgloveView(a.port).start()
+    with fx.FoxgloveView(0) as a, pytest.raises(ConfigError, match="cannot serve Foxglove"):
+        fx.FoxgloveView(a.port).start()
 
 
 def test_shipped_layout_is_current_and_names_the_views_topics():
