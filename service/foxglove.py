@@ -37,8 +37,9 @@ The Plan message carries the chosen heading and its score only, not every candid
 the scene shows the chosen heading, not a fan of scored candidates.
 
 Callbacks only enqueue; one thread of the view builds and logs the messages (the scene
-at most every SCENE_PERIOD s), so a slow client or a long path never holds the
-service's worker. ``foxglove-sdk`` is imported when a view starts (``pip install
+at most every SCENE_PERIOD s, and again every REFRESH_PERIOD s with the latest fixes
+for a client that connects after the last change), so a slow client or a long path
+never holds the service's worker. ``foxglove-sdk`` is imported when a view starts (``pip install
 'robustloc[foxglove]'``): the daemon runs without it.
 """
 
@@ -74,6 +75,7 @@ RAW = {"estimate": "/robustloc/estimate", "plan": "/robustloc/plan", "diagnostic
 WORLD_FRAME = "local_ned"
 DISPLAY_FRAME = "map"
 SCENE_PERIOD = 0.1      # s: the scene is rebuilt at most this often
+REFRESH_PERIOD = 1.0    # s: when nothing changes, the scene and the latest fixes are sent again (late clients)
 MAX_PATH = 5000         # points kept per path (oldest dropped)
 MAX_QUEUE = 1024        # inputs waiting for the view's thread; beyond it an input is dropped and counted
 ELLIPSE_SIGMA = 3.0     # the covariance ellipse drawn: this many standard deviations
@@ -165,6 +167,7 @@ class FoxgloveView:
         self._estimate: Estimate | None = None
         self._plans: dict[int, Plan] = {}
         self._seen_rejection = -math.inf
+        self._last_fix: dict[tuple[int, str], tuple[float, float]] = {}
         self._dirty = False
         self._scene_at = -math.inf
 
@@ -262,9 +265,14 @@ class FoxgloveView:
                     log.debug("foxglove view: %s input skipped: %s", item[0], exc)
                 except Exception:   # the view outlives a bad input, and the service never waits for it
                     log.exception("foxglove view: %s input failed", item[0])
-            if self._dirty and time.monotonic() - self._scene_at >= SCENE_PERIOD:
+            since = time.monotonic() - self._scene_at
+            refresh = since >= REFRESH_PERIOD and (self._believed or self._true)
+            if (self._dirty and since >= SCENE_PERIOD) or refresh:
                 self._scene_at, self._dirty = time.monotonic(), False
                 try:
+                    if refresh:   # a client that connected since sees the last positions on the map too
+                        for (vehicle, what), (north, east) in list(self._last_fix.items()):
+                            self._fix(vehicle, what, north, east, time.time())
                     self._log_scene(time.time())
                 except Exception:   # as above: the next input redraws it
                     log.exception("foxglove view: scene failed")
@@ -305,6 +313,7 @@ class FoxgloveView:
 
     def _fix(self, vehicle: int, what: str, north: float, east: float, wall: float) -> None:
         m = self._fx.messages
+        self._last_fix[(vehicle, what)] = (north, east)
         lat, lon = local_to_geodetic(north, east, self.home[0], self.home[1])
         self._channel(vehicle_topic(vehicle, what), "fix").log(
             m.LocationFix(timestamp=m.Timestamp.from_epoch_secs(wall), frame_id=f"vehicle-{vehicle}",

@@ -269,7 +269,15 @@ def test_view_over_zenoh_forwards_camera_frames_and_health(tmp_path):
                 def received():   # the camera channel is advertised at the first frame, then subscribed
                     camera.put(frame)
                     return client.messages[topic] and client.messages[fx.RAW["estimate"]] and client.messages[fx.LOG]
-                assert wait_until(received, 30, interval=0.05), (client.topics(), {k: len(v) for k, v in client.messages.items()}, client.errors, view.dropped)
+                assert wait_until(received, 30, interval=0.05), (
+                    client.topics(), {k: len(v) for k, v in client.messages.items()}, client.errors, view.dropped)
+                late = WsClient(view.port)   # nothing changes any more: a late client still gets the picture
+                try:
+                    assert wait_until(lambda: late.messages[fx.SCENE] and late.messages[fx.vehicle_topic(1, "fix")],
+                                      10), late.topics()
+                    assert not late.errors, late.errors
+                finally:
+                    late.close()
                 stop.set()
                 runner.join(10)
         m.stop_sims()
