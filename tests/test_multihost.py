@@ -1,9 +1,15 @@
-"""More than one host, on loopback: two Zenoh routers (one ``robustloc router`` process on
-127.0.0.2, the "vehicle host"; one router session in-process on 127.0.0.1, the "service
-host", linked to the first), the SITL a client of the first, the service and an operator
-clients of the second, all with the shipped ``zenoh-router.json5`` / ``zenoh-client.json5``
-(addresses and ports substituted) and a fleet prefix. The mission completes through the
-routers, the operator reads the estimate, and nothing is published outside the prefix."""
+"""More than one host, with the shipped ``zenoh-router.json5`` / ``zenoh-client.json5``
+(addresses and ports substituted) and a fleet prefix.
+
+- On loopback: two Zenoh routers (a ``robustloc router`` process on 127.0.0.2, the
+  "vehicle host"; a router session in-process on 127.0.0.1, the "service host", linked
+  to the first), the SITL a client of the first, the service and an operator clients of
+  the second. The mission completes through the routers, the operator reads the
+  estimate, and nothing is published outside the prefix.
+- In three Linux network namespaces (root; skipped with the reason elsewhere) joined
+  only by two veth links to the service host's router: the operator reads the service,
+  its link is cut, the mission completes with every bearing journaled, and once the
+  link is back the operator reads the service's last estimate."""
 
 from __future__ import annotations
 
@@ -15,8 +21,9 @@ import sys
 import threading
 from pathlib import Path
 
+import pytest
 import zenoh
-from conftest import free_port, wait_until
+from conftest import free_port, journal_mission_state, wait_until
 from test_service import PAPER
 
 from robustloc.bridges.messages import Estimate
@@ -24,6 +31,8 @@ from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.cli import main
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
+from robustloc.service.export import replay_journal
+from robustloc.service.journal import Journal
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "service" / "examples"
@@ -44,31 +53,53 @@ def example(name: str, out: Path, listen: str | None = None, connect: str | None
     return str(path)
 
 
-def start_router(config: str) -> tuple[subprocess.Popen, list[str], threading.Thread]:
-    """``robustloc router --config FILE`` in a process of its own, once it is up: the
-    process, its output lines (read as they come) and their reader."""
-    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "router", "--config", config],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    ready = threading.Event()
-    lines: list[str] = []
+class Output:
+    """The output lines of a process, read as they come."""
 
-    def read():
-        for line in proc.stdout:
-            lines.append(line)
-            if line.startswith("robustloc router: zenoh"):
-                ready.set()
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
-    if not ready.wait(60):
-        proc.kill()
-        raise AssertionError(f"router did not start: {lines}")
-    return proc, lines, reader
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc, self.lines = proc, []
+        self._cond = threading.Condition()
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            with self._cond:
+                self.lines.append(line)
+                self._cond.notify_all()
+
+    def wait_for(self, prefix: str, timeout: float = 60) -> None:
+        with self._cond:
+            if not self._cond.wait_for(lambda: any(ln.startswith(prefix) for ln in self.lines) or
+                                       self.proc.poll() is not None, timeout) or \
+                    not any(ln.startswith(prefix) for ln in self.lines):
+                raise AssertionError(f"no {prefix!r} line: {self.lines}")
+
+    def stop(self, timeout: float = 30) -> str:
+        """SIGTERM (if still running), wait, and the whole output."""
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGTERM)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(10)
+        self.reader.join(10)
+        return "".join(self.lines)
+
+
+def start_router(config: str) -> Output:
+    """``robustloc router --config FILE`` in a process of its own, once it is up."""
+    out = Output(subprocess.Popen([sys.executable, "-m", "robustloc", "router", "--config", config],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    out.wait_for("robustloc router: zenoh")
+    return out
 
 
 def test_mission_through_two_routers_with_a_fleet_prefix(tmp_path, capsys):
     p1, p2 = free_port(), free_port()
     r1_locator, r2_locator = f"tcp/{VEHICLE_HOST}:{p1}", f"tcp/{SERVICE_HOST}:{p2}"
-    r1, r1_output, r1_reader = start_router(example("zenoh-router.json5", tmp_path, listen=r1_locator))
+    r1 = start_router(example("zenoh-router.json5", tmp_path, listen=r1_locator))
     sessions: list[zenoh.Session] = []
     try:
         r2 = zenoh.open(zenoh.Config.from_file(
@@ -108,7 +139,117 @@ def test_mission_through_two_routers_with_a_fleet_prefix(tmp_path, capsys):
     finally:
         for s in reversed(sessions):
             s.close()
-        os.kill(r1.pid, signal.SIGTERM)
-        r1.wait(20)
-        r1_reader.join(10)
-    assert r1.returncode == 0 and "robustloc router: stopped\n" in r1_output   # SIGTERM: a clean stop
+        r1_output = r1.stop()
+    assert r1.proc.returncode == 0 and "robustloc router: stopped\n" in r1_output   # SIGTERM: a clean stop
+
+
+# ---------------------------------------------------------------- separate network stacks
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", *args], check=True, capture_output=True, timeout=20)
+
+
+def _netns_available() -> str | None:
+    """None if network namespaces can be made here, else why not."""
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    name = f"rlprobe{os.getpid()}"
+    try:
+        _ip("netns", "add", name)
+        _ip("netns", "del", name)
+    except (OSError, subprocess.SubprocessError) as exc:
+        return f"cannot make a network namespace: {exc}"
+    return None
+
+
+class Hosts:
+    """Three network namespaces: vehicle (10.77.1.1) -- service (10.77.1.2 | 10.77.2.1) --
+    operator (10.77.2.2), two veth links, each namespace with its loopback up."""
+
+    def __init__(self) -> None:
+        tag = os.getpid() % 100000
+        self.ns = {h: f"rl{h[0]}{tag}" for h in ("vehicle", "service", "operator")}
+        self.links = {"vehicle": (f"rlv{tag}", f"rlsv{tag}"), "operator": (f"rlo{tag}", f"rlso{tag}")}
+        self.made: list[str] = []
+        for ns in self.ns.values():
+            _ip("netns", "add", ns)
+            self.made.append(ns)
+            _ip("-n", ns, "link", "set", "lo", "up")
+        svc = self.ns["service"]
+        for host, net in (("vehicle", "10.77.1"), ("operator", "10.77.2")):
+            end, svc_end = self.links[host]
+            _ip("link", "add", end, "netns", self.ns[host], "type", "veth", "peer", "name", svc_end, "netns", svc)
+            ip_host, ip_svc = (f"{net}.1", f"{net}.2") if host == "vehicle" else (f"{net}.2", f"{net}.1")
+            _ip("-n", self.ns[host], "addr", "add", f"{ip_host}/24", "dev", end)
+            _ip("-n", svc, "addr", "add", f"{ip_svc}/24", "dev", svc_end)
+            _ip("-n", self.ns[host], "link", "set", end, "up")
+            _ip("-n", svc, "link", "set", svc_end, "up")
+
+    def link(self, host: str, up: bool) -> None:
+        """Cut (or restore) ``host``'s link to the service host, on both ends."""
+        end, svc_end = self.links[host]
+        _ip("-n", self.ns[host], "link", "set", end, "up" if up else "down")
+        _ip("-n", self.ns["service"], "link", "set", svc_end, "up" if up else "down")
+
+    def run(self, host: str, *args: str) -> Output:
+        """``robustloc ARGS`` on ``host``."""
+        return Output(subprocess.Popen(["ip", "netns", "exec", self.ns[host], sys.executable, "-m", "robustloc",
+                                        *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+
+    def close(self) -> None:
+        for ns in self.made:   # deleting a namespace deletes its veth ends
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=20, check=False)
+
+
+def _client(hosts: Hosts, conf: str, *args: str, timeout: float = 20, ok: bool = True) -> dict | str:
+    """``robustloc client ARGS`` on the operator host: its JSON reply, or (``ok`` False)
+    its one-line refusal."""
+    proc = hosts.run("operator", "client", "--zenoh-config", conf, "--prefix", FLEET, "--timeout", str(timeout),
+                     *args)
+    proc.proc.wait(timeout + 60)
+    out = proc.stop()
+    assert (proc.proc.returncode == 0) == ok, out
+    return json.loads(out.strip().splitlines()[-1]) if ok else out
+
+
+def test_three_hosts_in_network_namespaces_joined_only_through_a_router(tmp_path):
+    why = _netns_available()
+    if why:
+        pytest.skip(why)
+    steps = 6
+    hosts = Hosts()
+    procs: list[Output] = []
+    try:
+        router_conf = example("zenoh-router.json5", tmp_path)   # listens on every interface of the service host
+        veh_conf = example("zenoh-client.json5", tmp_path, connect="tcp/10.77.1.2:7447")
+        svc_conf = example("zenoh-client.json5", tmp_path, connect="tcp/127.0.0.1:7447")
+        op_conf = example("zenoh-client.json5", tmp_path, connect="tcp/10.77.2.1:7447")
+        procs.append(hosts.run("service", "router", "--config", router_conf))
+        procs[-1].wait_for("robustloc router: zenoh")
+        journal = tmp_path / "journal.db"
+        procs.append(hosts.run("service", "serve", "--journal", str(journal), "--max-steps", str(steps),
+                               "--prefix", FLEET, "--zenoh-config", svc_conf))
+        procs[-1].wait_for("robustloc serve: prefix")
+        # the operator sees the service across its link before the vehicle is even there
+        status = _client(hosts, op_conf, "status")
+        assert status["mission"]["state"] == "running" and sum(status["mission"]["steps"].values()) == 0
+        hosts.link("operator", up=False)   # cut: the vehicle side must not notice
+        assert "robustloc client: error:" in _client(hosts, op_conf, "status", timeout=2, ok=False)
+        procs.append(hosts.run("vehicle", "sim", "--zenoh-config", veh_conf, "--prefix", FLEET, "--seed", "3"))
+        assert wait_until(lambda: journal_mission_state(journal) == "completed", 60, 0.2), \
+            "mission did not complete with the operator's link cut"
+        hosts.link("operator", up=True)
+        est = _client(hosts, op_conf, "estimate")   # after the link is back: the latest, from the cache
+        assert est["type"] == "estimate" and est["source"] is not None
+    finally:
+        outputs = [p.stop() for p in reversed(procs)]   # the vehicle, the service, then the router
+        hosts.close()
+    with Journal(journal) as j:
+        bearings = list(j.events(("bearing",)))
+        updates = [e.payload for e in j.events(("update",))]
+    # nothing lost on the vehicle side: one bearing per step and the first look, all journaled
+    assert len(bearings) == steps + 1, (len(bearings), outputs)
+    assert sum(u["bearings"] for u in updates) == steps + 1
+    # what the operator read once back is the service's last estimate
+    _events, timed = replay_journal(journal)
+    assert est["step"] == timed[-1][1].step and est["source"] == [float(c) for c in timed[-1][1].source]
