@@ -4,6 +4,7 @@ and a command that needs an extra says which in one line (exit 1) and writes not
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import tomllib
@@ -11,22 +12,34 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 EXTRA_MODULES = ("cv2", "matplotlib", "tqdm", "mcap", "foxglove")
-# a process where the extras' modules do not exist (as after `pip install robustloc`)
+# a process where the extras' modules do not exist (as after `pip install robustloc`): it
+# runs each command line of argv (JSON) and prints [exit code, stdout, stderr] of each
 LEAN = f"""
-import importlib.abc, sys
+import contextlib, importlib.abc, io, json, sys
 class NotInstalled(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path, target=None):
         if name.split(".")[0] in {EXTRA_MODULES!r}:
             raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
 sys.meta_path.insert(0, NotInstalled())
 from robustloc.cli import main
-sys.exit(main(sys.argv[1:]))
+results = []
+for args in json.loads(sys.argv[1]):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(args)
+        except SystemExit as exc:
+            code = exc.code
+    results.append([code, out.getvalue(), err.getvalue()])
+print(json.dumps(results))
 """
 
 
-def lean(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", LEAN, *args], capture_output=True, text=True, timeout=120,
-                          cwd=cwd, check=False)
+def lean(*commands: list[str], cwd: Path) -> list[tuple[int, str, str]]:
+    done = subprocess.run([sys.executable, "-c", LEAN, json.dumps(commands)], capture_output=True, text=True,
+                          timeout=120, cwd=cwd, check=False)
+    assert done.returncode == 0, done.stderr
+    return [tuple(r) for r in json.loads(done.stdout.splitlines()[-1])]
 
 
 def test_base_dependencies_are_the_daemons_and_the_extras_hold_the_rest():
@@ -41,17 +54,17 @@ def test_base_dependencies_are_the_daemons_and_the_extras_hold_the_rest():
 
 
 def test_without_the_extras_the_service_runs_and_the_rest_says_what_to_install(tmp_path):
-    helped = lean("--help", cwd=tmp_path)
-    assert helped.returncode == 0, helped.stderr
+    refused = {("demo", "--steps", "3", "--out", "out"): "demo", ("sim", "--vehicle", "2"): "demo",
+               ("bridge", "vision", "--vehicle", "1"): "vision",
+               ("serve", "--journal", "j.db", "--foxglove", "0"): "foxglove"}
+    (code, helped, _), (pcode, printed, perr), *rest = lean(["--help"], ["serve", "--print-config"],
+                                                           *map(list, refused), cwd=tmp_path)
+    assert code == 0
     for cmd in ("demo", "serve", "router", "view", "replay", "sim", "compare", "bridge", "client", "export",
                 "schemas"):
-        assert f"    {cmd} " in helped.stdout, cmd
-    printed = lean("serve", "--print-config", cwd=tmp_path)
-    assert printed.returncode == 0 and "criterion" in printed.stdout, printed.stderr
-    for args, extra in ((("demo", "--steps", "3", "--out", "out"), "demo"), (("sim", "--vehicle", "2"), "demo"),
-                        (("bridge", "vision", "--vehicle", "1"), "vision"),
-                        (("serve", "--journal", "j.db", "--foxglove", "0"), "foxglove")):
-        done = lean(*args, cwd=tmp_path)
-        assert done.returncode == 1 and done.stderr.count("\n") == 1, (args, done.stderr)
-        assert f"pip install 'robustloc[{extra}]'" in done.stderr, (args, done.stderr)
+        assert f"    {cmd} " in helped, cmd
+    assert pcode == 0 and "criterion" in printed, perr
+    for (args, extra), (code, _out, err) in zip(refused.items(), rest):
+        assert code == 1 and err.count("\n") == 1, (args, err)
+        assert f"pip install 'robustloc[{extra}]'" in err, (args, err)
     assert list(tmp_path.iterdir()) == [], list(tmp_path.iterdir())   # nothing written by a refusal

@@ -143,6 +143,65 @@ def test_mission_through_two_routers_with_a_fleet_prefix(tmp_path, capsys):
     assert r1.proc.returncode == 0 and "robustloc router: stopped\n" in r1_output   # SIGTERM: a clean stop
 
 
+def test_ten_vehicles_on_two_vehicle_hosts_one_service_no_bearing_lost(tmp_path):
+    """Scale beyond one router: 5 SITL rovers on each of two vehicle hosts (127.0.0.2 and
+    127.0.0.3, a router each), the service on a third router linked to both; one mission
+    of 10 vehicles completes and every bearing every rover took is journaled."""
+    steps, per_host = 5, 5
+    hosts = {"a": f"tcp/127.0.0.2:{free_port()}", "b": f"tcp/127.0.0.3:{free_port()}"}
+    svc_locator = f"tcp/{SERVICE_HOST}:{free_port()}"
+    sessions: list[zenoh.Session] = []
+    sims: list[SitlVehicle] = []
+    subs: list = []
+    published: list[int] = []
+    try:
+        for locator in hosts.values():
+            sessions.append(zenoh.open(zenoh.Config.from_file(example("zenoh-router.json5", tmp_path,
+                                                                       listen=locator))))
+        hub_conf = example("zenoh-router.json5", tmp_path, listen=svc_locator, connect=hosts["a"])
+        hub = zenoh.Config.from_file(hub_conf)
+        hub.insert_json5("connect/endpoints", json.dumps(list(hosts.values())))   # linked to both vehicle hosts
+        sessions.append(zenoh.open(hub))
+        assert wait_until(lambda: len(list(sessions[-1].info.routers_zid())) == 2, 20), "routers did not link"
+        vehicles = tuple(range(1, 2 * per_host + 1))
+        for i, v in enumerate(vehicles):
+            locator = hosts["a"] if i < per_host else hosts["b"]
+            if i % per_host == 0:
+                sessions.append(open_session(ZenohSettings(config_file=example("zenoh-client.json5", tmp_path,
+                                                                               connect=locator))))
+                # every bearing the host's own rovers publish, counted on their host (the other
+                # host's arrive here too, through the routers)
+                own = set(vehicles[i:i + per_host])
+                subs.append(sessions[-1].declare_subscriber(
+                    f"{FLEET}/*/bearing", lambda s, own=own: int(str(s.key_expr).split("/")[1]) in own and
+                    published.append(int(str(s.key_expr).split("/")[1]))))
+            start = (0.3 * (i % per_host), -0.2 * (i // per_host) - 0.1 * (i % per_host))
+            sims.append(SitlVehicle(PAPER.with_(start=start), SitlConfig(vehicle=v, seed=10 + v, lockstep=True,
+                                                                         prefix=FLEET), session=sessions[-1]))
+        config = ServiceConfig(prefix=FLEET, vehicles=vehicles, max_steps=steps, journal=str(tmp_path / "j.db"),
+                               candidates=90, zenoh_config=example("zenoh-client.json5", tmp_path,
+                                                                   connect=svc_locator))
+        with Service(config) as svc:
+            for sim in sims:
+                sim.start()
+            assert svc.wait(timeout=90), "the ten-vehicle mission did not complete"
+            state = svc.snapshot()
+            for sim in sims:
+                sim.stop()
+        assert state["mission"]["state"] == "completed"
+        assert all(n == steps for n in state["mission"]["steps"].values()), state["mission"]["steps"]
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        for s in reversed(sessions):
+            s.close()
+    with Journal(tmp_path / "j.db") as j:
+        journaled = [e.vehicle for e in j.events(("bearing",))]
+    # 0 lost: every bearing a rover published is journaled, its first look and one per step
+    assert sorted(journaled) == sorted(published), (len(journaled), len(published))
+    assert {v: journaled.count(v) for v in vehicles} == {v: steps + 1 for v in vehicles}
+
+
 # ---------------------------------------------------------------- separate network stacks
 
 def _ip(*args: str) -> None:
@@ -212,6 +271,7 @@ def _client(hosts: Hosts, conf: str, *args: str, timeout: float = 20, ok: bool =
     return json.loads(out.strip().splitlines()[-1]) if ok else out
 
 
+@pytest.mark.slow
 def test_three_hosts_in_network_namespaces_joined_only_through_a_router(tmp_path):
     why = _netns_available()
     if why:
