@@ -76,6 +76,7 @@ WORLD_FRAME = "local_ned"
 DISPLAY_FRAME = "map"
 SCENE_PERIOD = 0.1      # s: the scene is rebuilt at most this often
 REFRESH_PERIOD = 1.0    # s: when nothing changes, the scene and the latest fixes are sent again (late clients)
+SCENE_CPU_SHARE = 0.1   # of a core, at most, for building scenes (their period grows with their cost)
 MAX_PATH = 5000         # points kept per path (oldest dropped)
 MAX_QUEUE = 1024        # inputs waiting for the view's thread; beyond it an input is dropped and counted
 ELLIPSE_SIGMA = 3.0     # the covariance ellipse drawn: this many standard deviations
@@ -170,6 +171,7 @@ class FoxgloveView:
         self._last_fix: dict[tuple[int, str], tuple[float, float]] = {}
         self._dirty = False
         self._scene_at = -math.inf
+        self._scene_period = SCENE_PERIOD
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> FoxgloveView:
@@ -266,9 +268,10 @@ class FoxgloveView:
                 except Exception:   # the view outlives a bad input, and the service never waits for it
                     log.exception("foxglove view: %s input failed", item[0])
             since = time.monotonic() - self._scene_at
-            refresh = since >= REFRESH_PERIOD and (self._believed or self._true)
-            if (self._dirty and since >= SCENE_PERIOD) or refresh:
+            refresh = since >= max(REFRESH_PERIOD, self._scene_period) and (self._believed or self._true)
+            if (self._dirty and since >= self._scene_period) or refresh:
                 self._scene_at, self._dirty = time.monotonic(), False
+                cpu = time.thread_time()
                 try:
                     if refresh:   # a client that connected since sees the last positions on the map too
                         for (vehicle, what), (north, east) in list(self._last_fix.items()):
@@ -276,6 +279,9 @@ class FoxgloveView:
                     self._log_scene(time.time())
                 except Exception:   # as above: the next input redraws it
                     log.exception("foxglove view: scene failed")
+                # long paths make a scene dear: drawn less often, so the view takes at most
+                # SCENE_CPU_SHARE of a core (in serve, the process the service's worker runs in)
+                self._scene_period = max(SCENE_PERIOD, (time.thread_time() - cpu) / SCENE_CPU_SHARE)
 
     def _handle(self, kind: str, payload: Any, wall: float) -> None:
         if kind in RAW:
