@@ -273,13 +273,14 @@ def run_demo(args: argparse.Namespace) -> int:
         print(result.table())
         return 0 if result.completed else 1
     with view:
-        print(f"robustloc demo: live view on {view.url} (Foxglove: open connection, Foxglove WebSocket; "
+        print(f"robustloc demo: live view {view.where} (Foxglove: open connection, Foxglove WebSocket; "
               "layout docs/foxglove-layout.json)", flush=True)
         result = run_demo_mission(opts, view)
         print(result.table())
-        print(f"robustloc demo: the live view stays on {view.url}; Ctrl-C to stop", flush=True)
-        try:
-            threading.Event().wait()
-        except KeyboardInterrupt:
-            pass
+        if view.port is not None:
+            print(f"robustloc demo: the live view stays on {view.url}; Ctrl-C to stop", flush=True)
+            try:
+                threading.Event().wait()
+            except KeyboardInterrupt:
+                pass
     return 0 if result.completed else 1

@@ -130,7 +130,7 @@ def run_serve(args: argparse.Namespace) -> int:
         with svc:
             print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
                   f"criterion {config.criterion}, journal {config.journal}; "
-                  f"zenoh {svc.zenoh_where}" + ("" if view is None else f"; foxglove {view.url}"), flush=True)
+                  f"zenoh {svc.zenoh_where}" + ("" if view is None else f"; foxglove {view.where}"), flush=True)
             sdnotify.notify(f"READY=1\nSTATUS=serving vehicles {list(config.vehicles)}")
             watchdog = sdnotify.watchdog_interval()
             next_report = time.monotonic() + WAIT_REPORT
@@ -200,13 +200,13 @@ def run_view_command(args: argparse.Namespace) -> int:
     if args.print_layout:
         print(json.dumps(foxglove_layout(), indent=2))
         return 0
-    if args.foxglove is None:
-        raise ConfigError("view needs --foxglove PORT (the WebSocket Foxglove connects to)")
     prefix = keys.check_prefix(args.prefix)
     settings = settings_from_args(args)
     view = view_from_args(args, name="robustloc view")
+    if view is None:
+        raise ConfigError("view needs --foxglove PORT (the WebSocket Foxglove connects to) or --foxglove-record FILE")
     with open_session(settings) as session, view:
-        print(f"robustloc view: prefix {prefix}; zenoh {describe(settings)}; foxglove {view.url}", flush=True)
+        print(f"robustloc view: prefix {prefix}; zenoh {describe(settings)}; foxglove {view.where}", flush=True)
         stop, old = _stop_on_signals()
         try:
             run_view(session, prefix, view, stop, on_health=lambda level, text: log.log(

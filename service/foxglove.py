@@ -54,6 +54,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -128,17 +129,20 @@ def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
                    help="serve a Foxglove WebSocket on PORT (ws://HOST:PORT in Foxglove; 0: any free port)")
     g.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
                    help="address the Foxglove WebSocket binds (default 127.0.0.1; 0.0.0.0: every interface)")
+    g.add_argument("--foxglove-record", metavar="FILE.mcap",
+                   help="also record the view's channels to this MCAP file (must not exist), to play back in Foxglove")
     g.add_argument("--foxglove-home", metavar="LAT,LON[,ALT]",
                    help="geodetic origin of the local frame, for the map's LocationFix "
                         "(default ArduPilot SITL's home, %s)" % ",".join(map(str, ARDUPILOT_SITL_HOME)))
 
 
 def view_from_args(args: argparse.Namespace, name: str = "robustloc") -> FoxgloveView | None:
-    """The view of :func:`add_foxglove_arguments`' flags (not started), None without --foxglove."""
-    if getattr(args, "foxglove", None) is None:
+    """The view of :func:`add_foxglove_arguments`' flags (not started), None without
+    --foxglove or --foxglove-record."""
+    if getattr(args, "foxglove", None) is None and getattr(args, "foxglove_record", None) is None:
         return None
     home = ARDUPILOT_SITL_HOME if args.foxglove_home is None else parse_home(args.foxglove_home)
-    return FoxgloveView(args.foxglove, args.foxglove_host, home, name=name)
+    return FoxgloveView(args.foxglove, args.foxglove_host, home, name=name, record=args.foxglove_record)
 
 
 def _ns(wall: float) -> int:
@@ -147,13 +151,25 @@ def _ns(wall: float) -> int:
 
 class FoxgloveView:
     """The Foxglove WebSocket server and its channels (see the module docstring).
-    ``port`` 0 takes any free port (:attr:`port` says which). A context manager."""
+    ``port`` 0 takes any free port (:attr:`port` says which), None: no server.
+    ``record``: also write every channel to this MCAP file (it must not exist), which
+    Foxglove plays back with the same layout. A context manager."""
 
-    def __init__(self, port: int, host: str = "127.0.0.1", home: tuple[float, float, float] = ARDUPILOT_SITL_HOME,
-                 name: str = "robustloc") -> None:
-        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+    def __init__(self, port: int | None, host: str = "127.0.0.1",
+                 home: tuple[float, float, float] = ARDUPILOT_SITL_HOME, name: str = "robustloc",
+                 record: str | Path | None = None) -> None:
+        if port is not None and (isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535):
             raise ConfigError(f"--foxglove must be a TCP port 0..65535, got {port!r}")
+        if port is None and record is None:
+            raise ConfigError("a live view needs --foxglove PORT or --foxglove-record FILE")
+        self.record = None if record is None else Path(record)
+        if self.record is not None and (self.record.exists() or not self.record.parent.is_dir()):
+            why = "exists" if self.record.exists() else "is in a folder that does not exist"
+            raise ConfigError(f"--foxglove-record {self.record} {why}")
         self.host, self.requested_port, self.home, self.name = host, port, tuple(home), name
+        self._mcap = None
+        self._lock = threading.Lock()
+        self._subscribed: dict[str, int] = {}   # topic -> WebSocket clients subscribed
         self.port: int | None = None
         self.dropped = 0
         self._queue: queue.Queue = queue.Queue(maxsize=MAX_QUEUE)
@@ -183,12 +199,19 @@ class FoxgloveView:
 
         self._fx = foxglove
         self._ctx = foxglove.Context()
-        try:
-            self._server = foxglove.start_server(name=self.name, host=self.host, port=self.requested_port,
-                                                 context=self._ctx)
-        except (RuntimeError, OSError, ValueError) as exc:
-            raise ConfigError(f"cannot serve Foxglove on {self.host}:{self.requested_port}: {exc}") from exc
-        self.port = self._server.port
+        if self.requested_port is not None:
+            try:
+                self._server = foxglove.start_server(name=self.name, host=self.host, port=self.requested_port,
+                                                     context=self._ctx, server_listener=_Subscriptions(self))
+            except (RuntimeError, OSError, ValueError) as exc:
+                raise ConfigError(f"cannot serve Foxglove on {self.host}:{self.requested_port}: {exc}") from exc
+            self.port = self._server.port
+        if self.record is not None:
+            try:
+                self._mcap = foxglove.open_mcap(self.record, context=self._ctx)
+            except (RuntimeError, OSError, ValueError) as exc:
+                self.close()
+                raise ConfigError(f"cannot record to {self.record}: {exc}") from exc
         self._ch = {SCENE: SceneUpdateChannel(SCENE, context=self._ctx),
                     TF: FrameTransformsChannel(TF, context=self._ctx),
                     LOG: LogChannel(LOG, context=self._ctx),
@@ -197,7 +220,7 @@ class FoxgloveView:
             self._ch[topic] = foxglove.Channel(topic, message_encoding="json", context=self._ctx)
         self._thread = threading.Thread(target=self._run, name="foxglove-view", daemon=True)
         self._thread.start()
-        log.info("foxglove view on ws://%s:%d", self.host, self.port)
+        log.info("foxglove view: %s", self.where)
         return self
 
     def close(self, timeout: float = 5.0) -> None:
@@ -212,6 +235,9 @@ class FoxgloveView:
         for ch in self._ch.values():
             ch.close()
         self._ch = {}
+        if self._mcap is not None:
+            self._mcap.close()   # finishes the file: its summary and index
+            self._mcap = None
 
     def __enter__(self) -> FoxgloveView:
         return self.start()
@@ -220,13 +246,19 @@ class FoxgloveView:
         self.close()
 
     def has_subscriber(self, topic: str) -> bool:
-        """A client subscribes to ``topic`` (the server has taken the subscription)."""
-        ch = self._ch.get(topic)
-        return ch is not None and ch.has_sinks()
+        """A WebSocket client subscribes to ``topic`` (the server has taken the subscription)."""
+        with self._lock:
+            return self._subscribed.get(topic, 0) > 0
 
     @property
     def url(self) -> str:
         return f"ws://{self.host}:{self.port}"
+
+    @property
+    def where(self) -> str:
+        """The WebSocket's URL and the recording, for an operator."""
+        parts = ([] if self.port is None else [self.url]) + ([] if self.record is None else [f"recording {self.record}"])
+        return ", ".join(parts)
 
     # -- inputs (any thread: enqueue only) --------------------------------------------------
     def _put(self, item: tuple) -> None:
@@ -255,11 +287,18 @@ class FoxgloveView:
 
     # -- the view's thread ------------------------------------------------------------------
     def _run(self) -> None:
-        while not self._stop.is_set():
+        while True:
             try:
-                item = self._queue.get(timeout=SCENE_PERIOD)
+                item = self._queue.get(timeout=0.0 if self._stop.is_set() else SCENE_PERIOD)
             except queue.Empty:
                 item = None
+                if self._stop.is_set():   # closing: what was queued is handled, the last scene drawn
+                    if self._dirty:
+                        try:
+                            self._log_scene(time.time())
+                        except Exception:   # closing anyway
+                            log.exception("foxglove view: last scene failed")
+                    return
             if item is not None:
                 try:
                     self._handle(*item)
@@ -465,6 +504,21 @@ class FoxgloveView:
         self._ch[TF].log(m.FrameTransforms(transforms=[tf]), log_time=_ns(wall))
         self._ch[SCENE].log(self.scene_update(wall), log_time=_ns(wall))
 
+
+
+class _Subscriptions:
+    """The server's listener: which topics WebSocket clients subscribe to."""
+
+    def __init__(self, view: FoxgloveView) -> None:
+        self.view = view
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        with self.view._lock:
+            self.view._subscribed[channel.topic] = self.view._subscribed.get(channel.topic, 0) + 1
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        with self.view._lock:
+            self.view._subscribed[channel.topic] = max(self.view._subscribed.get(channel.topic, 0) - 1, 0)
 
 
 def subscribe(view: FoxgloveView, session: Any, prefix: str, service: bool = True) -> list[Any]:

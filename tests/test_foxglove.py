@@ -18,6 +18,7 @@ import cv2
 import jsonschema
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from conftest import wait_until
 from test_service import PAPER, Mission
 
@@ -148,7 +149,7 @@ def _validate(obj: dict, name: str) -> None:
 
 def test_serve_hook_streams_every_channel_with_payloads_that_decode(tmp_path):
     m = Mission(tmp_path, steps=8)
-    view = fx.FoxgloveView(0)
+    view = fx.FoxgloveView(0, record=tmp_path / "live.mcap")
     client = None
     try:
         with view, Service(m.config, session=m.pair.a) as svc:
@@ -234,6 +235,19 @@ def test_serve_hook_streams_every_channel_with_payloads_that_decode(tmp_path):
     lat, lon = local_to_geodetic(last.poses[1][0], last.poses[1][1], *ARDUPILOT_SITL_HOME[:2])
     assert (fix["latitude"], fix["longitude"]) == pytest.approx((lat, lon), abs=1e-12)
 
+    # the recording: the same channels, the same schemas, what the client saw last recorded last
+    with (tmp_path / "live.mcap").open("rb") as fh:
+        recorded = defaultdict(list)
+        schemas = {}
+        for schema, channel, message in make_reader(fh).iter_messages():
+            recorded[channel.topic].append(message.data)
+            schemas[channel.topic] = (schema.name, channel.message_encoding)
+    assert want <= set(recorded), want - set(recorded)
+    assert schemas[fx.SCENE] == ("foxglove.SceneUpdate", "protobuf")
+    assert schemas[fx.vehicle_topic(1, "fix")] == ("foxglove.LocationFix", "protobuf")
+    assert Estimate.from_dict(json.loads(recorded[fx.RAW["estimate"]][-1])) == last
+    assert len(recorded[fx.METRICS]) == len(client.messages[fx.METRICS])   # every estimate's metrics
+
     # the log: the waiting line
     logs = [msg for _t, msg in client.messages[fx.LOG]]
     assert any("waiting for the heartbeat of vehicle 1" in msg["message"] and msg["level"] == "WARNING"
@@ -303,6 +317,10 @@ def test_bad_flags_are_one_line_errors():
         fx.parse_home("91,0")
     with pytest.raises(ConfigError, match="TCP port"):
         fx.FoxgloveView(70000)
+    with pytest.raises(ConfigError, match="--foxglove PORT or --foxglove-record"):
+        fx.FoxgloveView(None)
+    with pytest.raises(ConfigError, match="exists"):
+        fx.FoxgloveView(None, record=Path(__file__))
     with fx.FoxgloveView(0) as a, pytest.raises(ConfigError, match="cannot serve Foxglove"):
         fx.FoxgloveView(a.port).start()
 
