@@ -25,7 +25,7 @@ from robustloc.service.config import load_config
 from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
 from robustloc.service.export import replay_journal, sigma_max
-from robustloc.service.foxglove import add_foxglove_arguments, run_view, view_from_args
+from robustloc.service.foxglove import add_foxglove_arguments, health_text, run_view, view_from_args
 from robustloc.service.foxglove import layout as foxglove_layout
 
 log = logging.getLogger(__name__)
@@ -135,6 +135,7 @@ def run_serve(args: argparse.Namespace) -> int:
             watchdog = sdnotify.watchdog_interval()
             next_report = time.monotonic() + WAIT_REPORT
             next_ping = time.monotonic()
+            last_health = None
             while not stop.wait(0.2):
                 if isinstance(svc.error, RobustlocError):   # a known fail-stop (the journal cannot write)
                     raise RobustlocError(f"service stopped: {svc.error}")
@@ -143,6 +144,11 @@ def run_serve(args: argparse.Namespace) -> int:
                 if watchdog is not None and time.monotonic() >= next_ping and svc.worker_alive():
                     next_ping = time.monotonic() + watchdog
                     sdnotify.notify("WATCHDOG=1")   # none while the worker is stuck: systemd restarts us
+                if view is not None:   # the live view's log: health changes, as `robustloc view` logs them
+                    level, text = health_text(svc.health())
+                    if text != last_health:
+                        view.log_line(level, text)
+                        last_health = text
                 if time.monotonic() >= next_report:
                     next_report = time.monotonic() + WAIT_REPORT
                     report = svc.waiting_report()

@@ -285,6 +285,11 @@ class Service:
         with self._snapshot_lock:
             return dict(self._state)
 
+    def health(self) -> dict[str, Any]:
+        """The ``service/health`` reply, as a get would have it (a copy)."""
+        with self._snapshot_lock:
+            return dict(self._health, worker_alive=self.worker_alive())
+
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the mission is completed or stopped (True) or ``timeout`` s pass."""
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -381,11 +386,11 @@ class Service:
     def _on_query(self, name: str, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         if name in ("state", "health") or (name == "config" and not payload):
-            with self._snapshot_lock:
-                body = {"state": self._state, "health": self._health,
-                        "config": self._state.get("config", {})}[name]
-                if name == "health":
-                    body = dict(body, worker_alive=self.worker_alive())
+            if name == "health":
+                body = self.health()
+            else:
+                with self._snapshot_lock:
+                    body = {"state": self._state, "config": self._state.get("config", {})}[name]
             query.reply(keys.service_queryable(self.config.prefix, name), json.dumps(body).encode())
             return
         self._enqueue(("query", name, query, payload))

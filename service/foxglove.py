@@ -539,15 +539,19 @@ def subscribe(view: FoxgloveView, session: Any, prefix: str, service: bool = Tru
     return subs
 
 
+def health_text(h: dict[str, Any]) -> tuple[str, str]:
+    """(level, text) of a ``service/health`` reply: "info" when ok, "warning" when degraded."""
+    text = (f"service {h.get('status')}: mission {h.get('mission')}, vehicles lost {h.get('vehicles_lost')}, "
+            f"rebooted {h.get('vehicles_rebooted')}, worker {'alive' if h.get('worker_alive') else 'STUCK'}")
+    return ("info" if h.get("status") == "ok" else "warning"), text
+
+
 def health_line(session: Any, prefix: str, timeout: float = 1.0) -> tuple[str, str]:
-    """(level, text) of the service's health (``service/health``): "info" when ok,
-    "warning" when degraded or when no service answers."""
+    """:func:`health_text` of the service's ``service/health`` over Zenoh; a warning when
+    no service answers."""
     for reply in session.get(keys.service_queryable(prefix, "health"), timeout=timeout):
         if reply.ok is not None:
-            h = json.loads(reply.ok.payload.to_bytes())
-            text = (f"service {h.get('status')}: mission {h.get('mission')}, vehicles lost {h.get('vehicles_lost')}, "
-                    f"rebooted {h.get('vehicles_rebooted')}, worker {'alive' if h.get('worker_alive') else 'STUCK'}")
-            return ("info" if h.get("status") == "ok" else "warning"), text
+            return health_text(json.loads(reply.ok.payload.to_bytes()))
     return "warning", f"no reply from the service on {keys.service_queryable(prefix, 'health')}"
 
 

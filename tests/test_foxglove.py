@@ -9,7 +9,11 @@ from __future__ import annotations
 import base64
 import json
 import math
+import re
+import signal
 import struct
+import subprocess
+import sys
 import threading
 from collections import defaultdict
 from pathlib import Path
@@ -19,7 +23,7 @@ import jsonschema
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from conftest import wait_until
+from conftest import free_port, wait_until
 from test_service import PAPER, Mission
 
 pytest.importorskip("foxglove")
@@ -334,3 +338,31 @@ def test_shipped_layout_is_current_and_names_the_views_topics():
         assert f'"{topic}' in text, topic
     for field in ("sigma_max", "sigma_min", "error"):
         assert field in fx.METRICS_SCHEMA["properties"] and f"{fx.METRICS}.{field}" in text
+
+
+def test_serve_with_foxglove_flag_logs_its_waiting_lines_to_the_view(tmp_path):
+    """``robustloc serve --foxglove 0`` as an operator starts it: the WebSocket it prints
+    serves the channels, the serve loop's "waiting for the heartbeat" line reaches the
+    Log channel, and SIGTERM stops both cleanly."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--zenoh-listen", endpoint,
+                             "--journal", str(tmp_path / "j.db"), "--foxglove", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    client = None
+    try:
+        first = proc.stdout.readline()
+        port = re.search(r"foxglove ws://127\.0\.0\.1:(\d+)", first)
+        assert port, first
+        client = WsClient(int(port[1]))
+
+        def waiting_logged():
+            return any("waiting for the heartbeat of vehicle 1" in msg["message"]
+                       for _t, msg in list(client.messages[fx.LOG]))
+        assert wait_until(waiting_logged, 30, 0.1), client.topics()
+        assert {fx.SCENE, fx.METRICS, fx.LOG} <= client.topics()
+    finally:
+        if client is not None:
+            client.close()
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0 and "robustloc serve: stopped cleanly" in out, out
