@@ -22,8 +22,8 @@ import cv2
 import jsonschema
 import numpy as np
 import pytest
-from mcap.reader import make_reader
 from conftest import free_port, wait_until
+from mcap.reader import make_reader
 from test_service import PAPER, Mission
 
 pytest.importorskip("foxglove")
