@@ -36,6 +36,7 @@ from robustloc.bridges.frames import FrameMeta, encode_frame
 from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME, local_to_geodetic
 from robustloc.bridges.messages import Estimate
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.demo import DemoOptions, run_demo_mission
 from robustloc.errors import ConfigError
 from robustloc.service import foxglove as fx
 from robustloc.service.daemon import Service
@@ -366,3 +367,20 @@ def test_serve_with_foxglove_flag_logs_its_waiting_lines_to_the_view(tmp_path):
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0 and "robustloc serve: stopped cleanly" in out, out
+
+
+def test_demo_feeds_the_view_the_truth_and_the_camera(tmp_path):
+    """``robustloc demo --camera --foxglove-record FILE``: the demo's view gets the service's
+    outputs, the truth and the camera frames; the recording holds them all."""
+    view = fx.FoxgloveView(None, record=tmp_path / "demo.mcap")
+    with view:
+        result = run_demo_mission(DemoOptions(out=tmp_path / "out", steps=4, camera=True, quiet=True), view)
+    assert result.completed
+    with (tmp_path / "demo.mcap").open("rb") as fh:
+        counts = defaultdict(int)
+        for _schema, channel, _message in make_reader(fh).iter_messages():
+            counts[channel.topic] += 1
+    for topic in (fx.SCENE, fx.METRICS, fx.RAW["estimate"], fx.vehicle_topic(1, "fix"),
+                  fx.vehicle_topic(1, "fix_true"), fx.vehicle_topic(1, "camera")):
+        assert counts[topic] > 0, (topic, dict(counts))
+    assert counts[fx.vehicle_topic(1, "camera")] >= 4   # a frame at each look
