@@ -99,6 +99,11 @@ class _ZenohOutputs:
     def publish(self, topic: str, payload: bytes) -> None:
         self.svc.publishers[topic].put(payload)
         self.svc.remember(topic, payload)
+        for listener in self.svc.listeners:
+            try:
+                listener(topic, payload)
+            except Exception:   # noqa: BLE001 - an observer (a live view) must not stop the worker
+                log.exception("output listener %r failed", listener)
 
     def send(self, vehicle: int, msg: Any) -> None:
         self.svc.links[vehicle].send(msg)
@@ -160,6 +165,8 @@ class Service:
         self.zenoh_where = "a session opened by the caller"
         # topic -> {vehicle (plans) or 0: latest payload}, newest last; replaced, never mutated
         self._latest: dict[str, dict[int, bytes]] = {}
+        #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
+        self.listeners: list[Any] = []
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Service":
@@ -267,10 +274,21 @@ class Service:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    def add_listener(self, listener: Any) -> None:
+        """Call ``listener(topic, payload)`` with every estimate, plan and diagnostics the
+        service publishes (the bytes put on Zenoh), from the worker thread: it must return
+        at once (enqueue). A live view (service.foxglove) is one."""
+        self.listeners.append(listener)
+
     def snapshot(self) -> dict[str, Any]:
         """The latest ``service/state`` snapshot (a copy; refreshed by the worker, no GTSAM)."""
         with self._snapshot_lock:
             return dict(self._state)
+
+    def health(self) -> dict[str, Any]:
+        """The ``service/health`` reply, as a get would have it (a copy)."""
+        with self._snapshot_lock:
+            return dict(self._health, worker_alive=self.worker_alive())
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the mission is completed or stopped (True) or ``timeout`` s pass."""
@@ -368,11 +386,11 @@ class Service:
     def _on_query(self, name: str, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         if name in ("state", "health") or (name == "config" and not payload):
-            with self._snapshot_lock:
-                body = {"state": self._state, "health": self._health,
-                        "config": self._state.get("config", {})}[name]
-                if name == "health":
-                    body = dict(body, worker_alive=self.worker_alive())
+            if name == "health":
+                body = self.health()
+            else:
+                with self._snapshot_lock:
+                    body = {"state": self._state, "config": self._state.get("config", {})}[name]
             query.reply(keys.service_queryable(self.config.prefix, name), json.dumps(body).encode())
             return
         self._enqueue(("query", name, query, payload))
