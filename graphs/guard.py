@@ -92,17 +92,32 @@ class TrapGuard:
         ok = np.ones(a.shape, dtype=bool)
         if not self.enabled:
             return ok
-        d = np.asarray(source, dtype=float) - np.asarray(current, dtype=float)
-        rng_now = math.hypot(d[0], d[1])
-        if self.los_exclusion_deg > 0 and rng_now > 0:
-            los = math.atan2(d[1], d[0])
-            # distance of a candidate from the line (both senses): |sin| small <=> near LOS
-            off = np.abs(np.sin(a - los))
-            ok &= off >= math.sin(math.radians(self.los_exclusion_deg)) - 1e-12
-        radius = self.standoff(sigma_max, step)
+        los_on, cl, sl, thr, radius, d0x, d0y, _step, rng_now = self.terms(current, source, step, sigma_max)
+        cos_a, sin_a = np.cos(a), np.sin(a)
+        if los_on:
+            # |sin(a - los)| small <=> near the line of sight (both senses)
+            ok &= np.abs(sin_a * cl - cos_a * sl) >= thr
         if radius > 0:
-            nx = d[0] - step * np.cos(a)
-            ny = d[1] - step * np.sin(a)
-            rng_next = np.hypot(nx, ny)
+            rng_next = np.hypot(d0x - step * cos_a, d0y - step * sin_a)
             ok &= (rng_next >= radius) | (rng_next >= rng_now)
         return ok
+
+    def terms(self, current, source, step: float, sigma_max: float) -> tuple[float, ...]:
+        """What :meth:`feasible` tests, as nine floats (the planner's kernel takes them):
+        line-of-sight test on (1.0 / 0.0), cos and sin of the line of sight, the least
+        |sin| allowed, the standoff radius (0: none), the estimate relative to ``current``
+        (x, y), the step, the current range."""
+        dx, dy = float(source[0]) - float(current[0]), float(source[1]) - float(current[1])
+        rng_now = math.hypot(dx, dy)
+        if not self.enabled:
+            return (0.0, 1.0, 0.0, 0.0, 0.0, dx, dy, float(step), rng_now)
+        los_on = self.los_exclusion_deg > 0 and rng_now > 0
+        los = math.atan2(dy, dx) if los_on else 0.0
+        thr = math.sin(math.radians(self.los_exclusion_deg)) - 1e-12
+        return (1.0 if los_on else 0.0, math.cos(los), math.sin(los), thr, self.standoff(sigma_max, step),
+                dx, dy, float(step), rng_now)
+
+
+#: TrapGuard() and TrapGuard.off(), made once (the planner's defaults; frozen, so shared)
+DEFAULT_GUARD = TrapGuard()
+NO_GUARD = TrapGuard.off()

@@ -42,6 +42,7 @@ from robustloc.graphs.criteria import (
     NAMES,
     check_criterion_names,
     covariance_criteria_2x2,
+    eig2x2,
     information_criteria_2x2,
     Criterion,
     UncertaintyParts,
@@ -50,13 +51,30 @@ from robustloc.graphs.criteria import (
     step_covariances,
     uncertainty_parts,
 )
-from robustloc.graphs.guard import TrapGuard
+from robustloc.graphs.guard import DEFAULT_GUARD, TrapGuard
 from robustloc.graphs.models import MotionNoise, azimuth_gradient, identification_row, wrap_angle
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)
+    return a
+
+
+def _checked(value, name: str, shape: tuple, copy: bool = True) -> np.ndarray:
+    """``value`` as a finite float array of ``shape`` (None: any length, the K bearings),
+    read-only (a copy unless ``copy`` is False), or InputError."""
+    try:
+        a = np.array(value, dtype=float, copy=copy or None)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"PlannerState.{name} must be numeric") from exc
+    if a.ndim != len(shape) or any(want is not None and got != want for got, want in zip(a.shape, shape)):
+        expected = tuple("K" if want is None else want for want in shape)
+        raise InputError(f"PlannerState.{name} has shape {a.shape}, expected {expected}")
+    if not np.isfinite(a).all():
+        raise InputError(f"PlannerState.{name} must be finite")
+    if copy:
+        a.setflags(write=False)
     return a
 
 
@@ -83,21 +101,8 @@ class PlannerState:
     joint_cov: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        def arr(name, shape_tail, ndim):
-            try:
-                a = np.asarray(getattr(self, name), dtype=float)
-            except (TypeError, ValueError) as exc:
-                raise InputError(f"PlannerState.{name} must be numeric") from exc
-            if a.ndim != ndim or a.shape[a.ndim - len(shape_tail):] != shape_tail:
-                raise InputError(f"PlannerState.{name} has shape {a.shape}, expected {('K',) * (ndim - len(shape_tail)) + shape_tail}")
-            if not np.all(np.isfinite(a)):
-                raise InputError(f"PlannerState.{name} must be finite")
-            object.__setattr__(self, name, _readonly(a))
-
-        arr("positions", (2,), 2)
-        arr("azimuths", (), 1)
-        arr("source", (2,), 1)
-        arr("current", (2,), 1)
+        for name, shape in (("positions", (None, 2)), ("azimuths", (None,)), ("source", (2,)), ("current", (2,))):
+            object.__setattr__(self, name, _checked(getattr(self, name), name, shape))
         if self.positions.shape[0] != self.azimuths.shape[0] or self.positions.shape[0] < 1:
             raise InputError("PlannerState: positions and azimuths must have the same length K >= 1")
         if not isinstance(self.motion, MotionNoise):
@@ -108,8 +113,7 @@ class PlannerState:
                 raise InputError(f"PlannerState.{name} must be a finite {'positive' if positive else 'non-negative'} number, got {v!r}")
             object.__setattr__(self, name, float(v))
         if self.joint_cov is not None:
-            arr("joint_cov", (4, 4), 2)
-            p = self.joint_cov
+            p = _checked(self.joint_cov, "joint_cov", (4, 4), copy=False)
             ap = np.abs(p)   # np.allclose(p, p.T, rtol=1e-9, atol=...) without its overhead
             if not np.all(np.abs(p - p.T) <= 1e-15 * max(1.0, float(ap.max())) + 1e-9 * ap.T):
                 raise InputError("PlannerState.joint_cov must be symmetric")
@@ -170,11 +174,20 @@ class PlanResult:
     guard_info: dict
 
 
+_HEADINGS: dict[int, np.ndarray] = {}
+
+
 def candidate_headings(n: int) -> np.ndarray:
-    """n headings uniformly spaced in (-pi, pi], rad."""
-    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 3:
-        raise InputError(f"candidates must be an integer >= 3, got {n!r}")
-    return -np.pi + 2.0 * np.pi * np.arange(1, n + 1) / n
+    """n headings uniformly spaced in (-pi, pi], rad (read-only, cached per n)."""
+    h = _HEADINGS.get(n) if type(n) is int else None
+    if h is None:
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 3:
+            raise InputError(f"candidates must be an integer >= 3, got {n!r}")
+        h = -np.pi + 2.0 * np.pi * np.arange(1, n + 1) / n
+        h.setflags(write=False)
+        if type(n) is int and len(_HEADINGS) < 64:
+            _HEADINGS[n] = h
+    return h
 
 
 # ----------------------------------------------------------------------------------------------
@@ -266,7 +279,11 @@ def _guard_setup(state: PlannerState, criterion: Criterion, guard: TrapGuard):
     d = state.source - state.current
     rng = float(math.hypot(d[0], d[1]))
     cov = state.source_covariance
-    sigma_max = float(math.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0))) if np.all(np.isfinite(cov)) else math.inf
+    a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+    if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
+        sigma_max = math.sqrt(max(float(eig2x2(a, b, c)[0]), 0.0))
+    else:
+        sigma_max = math.inf
     # the spread of bearing lines only grows with more bearings, so for the warm-up test
     # the last 256 suffice when they already pass (O(1) instead of an O(K log K) sort)
     m = state.azimuths
@@ -299,6 +316,8 @@ def _refine_offsets(width: float) -> np.ndarray:
 
 
 def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
+    if scorer is candidate_scores and _kernel is not None:
+        return _choose_compiled(state, criterion, headings, guard, sigma_max, refine)
     names = (criterion.name,)
     scores = scorer(state, criterion.family, headings, names)[criterion.name]
     allowed = guard.feasible(headings, state.current, state.source, state.step, sigma_max)
@@ -319,6 +338,87 @@ def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
             width /= 10.0
     heading = wrap_angle(heading)
     return heading, score, scores, int(np.count_nonzero(allowed)), fallback
+
+
+# ----------------------------------------------------------------------------------------------
+# The compiled one-step path: _choose for candidate_scores in one C pass per grid
+# ----------------------------------------------------------------------------------------------
+
+try:   # built by pip from graphs/_plankernel.c; without it the numpy path above plans alike
+    from robustloc.graphs import _plankernel as _kernel
+except ImportError:  # pragma: no cover - a source tree not installed with pip
+    _kernel = None
+
+_FAMILY_CODES = {family: i for i, family in enumerate(FAMILIES)}
+_NAME_CODES = {name: i for i, name in enumerate(NAMES)}
+
+
+def _kernel_terms(state: PlannerState, family: str) -> np.ndarray:
+    """The per-state constants of :func:`candidate_scores` for ``family``, in the kernel's
+    order (graphs/_plankernel.c); cached on the state."""
+    key = "_kernel_terms_" + family
+    cache = state.__dict__.get(key)
+    if cache is not None:
+        return cache
+    var_r = (state.step * state.motion.step_rel_std) ** 2
+    var_t = (state.step * state.motion.heading_std) ** 2
+    terms = [float(state.source[0]), float(state.source[1]), float(state.current[0]), float(state.current[1]),
+             state.step, var_r, var_t]
+    if family == "identification":
+        n = state.normal
+        terms += [n[0, 0], n[0, 1], n[1, 1]]
+    elif family == "uncertainty":
+        parts = state.uncertainty
+        n, b, t, sl = parts.normal, parts.b, parts.t, parts.s_last
+        terms += [n[0, 0], n[0, 1], n[1, 1], b[0, 0], b[0, 1], b[1, 1], t[0, 0], t[0, 1], t[1, 0], t[1, 1],
+                  sl[0, 0], sl[0, 1], sl[1, 1], state.bearing_std ** 2, state.model_sigma ** 2]
+    else:
+        pj = _joint(state)
+        e, dm, sig = pj["e"], pj["d"], pj["sigma"]
+        terms += [e[0, 0], e[0, 1], e[1, 1], dm[0, 0], dm[0, 1], dm[1, 0], dm[1, 1], sig[0, 0], sig[0, 1],
+                  sig[1, 1], state.bearing_std ** 2]
+    cache = np.array(terms, dtype=float)
+    state.__dict__[key] = cache                     # cache only; the state stays immutable
+    return cache
+
+
+_GRID_TRIG: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _grid_trig(headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of ``headings``; of a :func:`candidate_headings` grid, computed once."""
+    if headings is not _HEADINGS.get(headings.size):
+        return np.cos(headings), np.sin(headings)
+    trig = _GRID_TRIG.get(headings.size)
+    if trig is None:
+        trig = _GRID_TRIG[headings.size] = (np.cos(headings), np.sin(headings))
+    return trig
+
+
+def _choose_compiled(state, criterion, headings, guard, sigma_max, refine):
+    """:func:`_choose` with :func:`candidate_scores` as scorer, each grid scored, guarded
+    and searched in one kernel call: the same heading, score and scores bit for bit."""
+    family, name, maximise = _FAMILY_CODES[criterion.family], _NAME_CODES[criterion.name], criterion.maximise
+    terms = _kernel_terms(state, criterion.family)
+    gterms = np.array(guard.terms(state.current, state.source, state.step, sigma_max), dtype=float)
+    cos_a, sin_a = _grid_trig(headings)
+    scores = np.empty(headings.size)
+    best_ok, best_any, n_allowed = _kernel.choose(cos_a, sin_a, scores, family, name, maximise, terms, gterms)
+    fallback = best_ok < 0
+    best = best_any if fallback else best_ok
+    if best < 0:
+        criterion.best_index(scores)                 # raises: no finite score
+    heading, score = float(headings[best]), float(scores[best])
+    if refine and not fallback:
+        width = 2.0 * np.pi / headings.size
+        fs = np.empty(_REFINE_STEPS.size)
+        for _ in range(REFINE_ROUNDS):
+            fine = heading + _refine_offsets(width)
+            j, _, _ = _kernel.choose(np.cos(fine), np.sin(fine), fs, family, name, maximise, terms, gterms)
+            if j >= 0 and criterion.better(float(fs[j]), score):
+                heading, score = float(fine[j]), float(fs[j])
+            width /= 10.0
+    return wrap_angle(heading), score, scores, n_allowed, fallback
 
 
 def lookahead_scores(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
@@ -533,7 +633,7 @@ def plan_with_scorer(state, criterion, candidates, refine, guard, scorer, horizo
     crit = parse_criterion(criterion)
     if crit.family == "posterior" and state.joint_cov is None:
         raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
-    guard = TrapGuard() if guard is None else guard
+    guard = DEFAULT_GUARD if guard is None else guard
     if not isinstance(guard, TrapGuard):
         raise InputError("guard must be a TrapGuard")
     if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= 1000:

@@ -51,7 +51,7 @@ import numpy as np
 
 from robustloc.errors import InputError
 from robustloc.graphs.criteria import NAMES, parse_criterion
-from robustloc.graphs.guard import TrapGuard
+from robustloc.graphs.guard import DEFAULT_GUARD, NO_GUARD
 from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, wrap_angle
 from robustloc.graphs.planner import EXPECTATION_HYPOTHESES, PlannerState, plan_heading
 
@@ -286,7 +286,7 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     state = PlannerState(positions, azimuths, source, know.current, know.step, weights["motion"],
                          weights["bearing_std"], weights["model_sigma"], joint)
     res = plan_heading(state, crit, candidates=rule.candidates, refine=rule.refine,
-                       guard=TrapGuard() if guarded else TrapGuard.off(), horizon=horizon,
+                       guard=DEFAULT_GUARD if guarded else NO_GUARD, horizon=horizon,
                        expectation=rule.family == "expected")
     if mode == "plan" and res.criterion.key != crit.key:
         mode = "warmup"

@@ -1,0 +1,173 @@
+/* The planner's one-step scoring, guard and choice in one pass (graphs/planner.py).
+ *
+ * choose(cos, sin, out, family, name, maximise, terms, guard) scores every heading whose
+ * cosine and sine are given (float64 buffers of one length n), writes the scores to
+ * ``out``, applies the trap guard and returns (best allowed, best overall, allowed count):
+ * the index of the best finite score among the headings the guard allows (-1 if none),
+ * the best finite score among all (-1 if none), the number the guard allows. Ties go to
+ * the first index, as numpy's argmin/argmax.
+ *
+ * Every expression is the one of graphs/planner.py's candidate_scores and
+ * graphs/criteria.py's *_criteria_2x2, operation for operation and in the same order,
+ * and the guard is graphs/guard.py's TrapGuard.feasible: with IEEE double arithmetic and
+ * no contraction into fused multiply-adds (built with -ffp-contract=off) the scores are
+ * the numpy fast path's bit for bit (tests/test_planner.py holds them equal). Sines and
+ * cosines come from the caller (numpy), so no libm difference can enter.
+ *
+ * family: 0 identification, 1 uncertainty, 2 posterior; name: 0 d, 1 cond, 2 e, 3 a.
+ * terms (float64): sx, sy, cx, cy, r, var_r, var_t, then per family
+ *   identification: n00, n01, n11
+ *   uncertainty:    n00, n01, n11, b00, b01, b11, t00, t01, t10, t11, s00, s01, s11, var_m, var_f
+ *   posterior:      e00, e01, e11, d00, d01, d10, d11, g00, g01, g11, var_m
+ * guard (float64): los_on, cos_los, sin_los, threshold, radius, d0x, d0y, step, range_now
+ *   (los_on 0 and radius 0: the guard allows every heading)
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+
+static double clip0(double x) { return x < 0.0 ? 0.0 : x; }   /* np.maximum(x, 0): NaN stays NaN */
+
+static double root_det(double det) { return sqrt(sqrt(clip0(det))); }
+
+/* criteria.information_criteria_2x2 / covariance_criteria_2x2, one name */
+static double criterion(int info, int name, double a, double b, double c) {
+    double det = a * c - b * b;
+    if (name == 0) return root_det(det);
+    if (!info && name == 3) return a + c;
+    double tr = a + c, half = 0.5 * (a - c);
+    double lam_max = 0.5 * tr + sqrt(half * half + b * b);
+    double lam_min = lam_max > 0 ? det / lam_max : 0.0;
+    lam_min = clip0(lam_min);
+    if (info) {
+        if (name == 1) return sqrt(lam_min / lam_max);
+        if (name == 2) return sqrt(lam_min);
+        return det > 0 ? tr / det : INFINITY;
+    }
+    if (name == 1) return lam_max > 0 ? sqrt(lam_min / lam_max) : 0.0;
+    return sqrt(lam_max);
+}
+
+static int get(PyObject *obj, Py_buffer *view, int writable, const char *what) {
+    if (PyObject_GetBuffer(obj, view, writable ? PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS : PyBUF_C_CONTIGUOUS) < 0)
+        return -1;
+    if (view->itemsize != 8) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_TypeError, "%s must be a float64 buffer", what);
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *choose(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "choose(cos, sin, out, family, name, maximise, terms, guard)");
+        return NULL;
+    }
+    int family = (int)PyLong_AsLong(args[3]), name = (int)PyLong_AsLong(args[4]);
+    int maximise = PyObject_IsTrue(args[5]);
+    if (PyErr_Occurred()) return NULL;
+    if (family < 0 || family > 2 || name < 0 || name > 3) {
+        PyErr_SetString(PyExc_ValueError, "family must be 0..2 and name 0..3");
+        return NULL;
+    }
+    static const Py_ssize_t n_terms[3] = {10, 22, 18};
+    Py_buffer vc, vs, vo, vt, vg;
+    if (get(args[0], &vc, 0, "cos") < 0) return NULL;
+    if (get(args[1], &vs, 0, "sin") < 0) { PyBuffer_Release(&vc); return NULL; }
+    if (get(args[2], &vo, 1, "out") < 0) { PyBuffer_Release(&vc); PyBuffer_Release(&vs); return NULL; }
+    if (get(args[6], &vt, 0, "terms") < 0) {
+        PyBuffer_Release(&vc); PyBuffer_Release(&vs); PyBuffer_Release(&vo); return NULL;
+    }
+    if (get(args[7], &vg, 0, "guard") < 0) {
+        PyBuffer_Release(&vc); PyBuffer_Release(&vs); PyBuffer_Release(&vo); PyBuffer_Release(&vt); return NULL;
+    }
+    Py_ssize_t n = vc.len / 8;
+    PyObject *result = NULL;
+    if (vs.len != vc.len || vo.len != vc.len || vt.len != 8 * n_terms[family] || vg.len != 8 * 9) {
+        PyErr_SetString(PyExc_ValueError, "cos, sin and out must have one length; terms and guard their own");
+        goto done;
+    }
+    const double *ca = vc.buf, *sa = vs.buf, *t = vt.buf, *g = vg.buf;
+    double *out = vo.buf;
+    const double sx = t[0], sy = t[1], cx = t[2], cy = t[3], r = t[4], var_r = t[5], var_t = t[6];
+    const double *k = t + 7;
+    const int los_on = g[0] != 0.0;
+    const double cl = g[1], sl = g[2], thr = g[3], radius = g[4], d0x = g[5], d0y = g[6], step = g[7],
+                 rng_now = g[8];
+    Py_ssize_t best_ok = -1, best_any = -1, allowed = 0;
+    double v_ok = 0.0, v_any = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double c = ca[i], s = sa[i];
+        const double dx = sx - (cx + r * c), dy = sy - (cy + r * s);
+        const double rho2 = dx * dx + dy * dy;
+        double a11, a12, a22, score;
+        if (family == 0) {
+            const double inv_rho = 1.0 / sqrt(rho2);
+            const double jx = dy * inv_rho, jy = -dx * inv_rho;
+            a11 = k[0] + jx * jx;
+            a12 = k[1] + jx * jy;
+            a22 = k[2] + jy * jy;
+            score = criterion(1, name, a11, a12, a22);
+        } else {
+            const double cc = c * c, ss = s * s, cs = c * s;
+            const double q11 = var_r * cc + var_t * ss, q12 = (var_r - var_t) * cs, q22 = var_r * ss + var_t * cc;
+            if (family == 1) {
+                const double inv_rho = 1.0 / sqrt(rho2);
+                const double jx = dy * inv_rho, jy = -dx * inv_rho;
+                const double n11 = k[0] + jx * jx, n12 = k[1] + jx * jy, n22 = k[2] + jy * jy;
+                const double tjx = k[6] * jx + k[7] * jy, tjy = k[8] * jx + k[9] * jy;
+                const double s11 = k[10] + q11, s12 = k[11] + q12, s22 = k[12] + q22;
+                const double w = s11 * jx * jx + 2.0 * s12 * jx * jy + s22 * jy * jy + rho2 * k[13] + k[14];
+                const double b11 = k[3] + 2.0 * tjx * jx + w * jx * jx;
+                const double b12 = k[4] + tjx * jy + jx * tjy + w * jx * jy;
+                const double b22 = k[5] + 2.0 * tjy * jy + w * jy * jy;
+                const double p = n22, q = -n12, rr = n11;
+                const double det = n11 * n22 - n12 * n12;
+                const double m11 = p * b11 + q * b12, m12 = p * b12 + q * b22;
+                const double m21 = q * b11 + rr * b12, m22 = q * b12 + rr * b22;
+                const double inv_det2 = 1.0 / (det * det);
+                a11 = (m11 * p + m12 * q) * inv_det2;
+                a12 = (m11 * q + m12 * rr) * inv_det2;
+                a22 = (m21 * q + m22 * rr) * inv_det2;
+            } else {
+                const double gx = -dy / rho2, gy = dx / rho2;
+                const double ssum = (k[0] + q11) * gx * gx + 2.0 * (k[1] + q12) * gx * gy + (k[2] + q22) * gy * gy
+                                    + k[10];
+                const double px = k[3] * gx + k[4] * gy, py = k[5] * gx + k[6] * gy;
+                const double inv_s = 1.0 / ssum;
+                a11 = k[7] - px * px * inv_s;
+                a12 = k[8] - px * py * inv_s;
+                a22 = k[9] - py * py * inv_s;
+            }
+            score = criterion(0, name, a11, a12, a22);
+        }
+        out[i] = score;
+        int ok = 1;
+        if (los_on) ok = fabs(s * cl - c * sl) >= thr;
+        if (radius > 0) {
+            const double rn = hypot(d0x - step * c, d0y - step * s);
+            ok = ok && (rn >= radius || rn >= rng_now);
+        }
+        allowed += ok;
+        if (!isfinite(score)) continue;
+        if (best_any < 0 || (maximise ? score > v_any : score < v_any)) { best_any = i; v_any = score; }
+        if (ok && (best_ok < 0 || (maximise ? score > v_ok : score < v_ok))) { best_ok = i; v_ok = score; }
+    }
+    result = Py_BuildValue("(nnn)", best_ok, best_any, allowed);
+done:
+    PyBuffer_Release(&vc); PyBuffer_Release(&vs); PyBuffer_Release(&vo); PyBuffer_Release(&vt); PyBuffer_Release(&vg);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"choose", (PyCFunction)(void (*)(void))choose, METH_FASTCALL,
+     "choose(cos, sin, out, family, name, maximise, terms, guard) -> (best allowed, best, allowed count)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_plankernel", "The planner's one-step scoring kernel.",
+                                    -1, methods};
+
+PyMODINIT_FUNC PyInit__plankernel(void) { return PyModule_Create(&module); }
