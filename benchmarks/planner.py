@@ -1,21 +1,41 @@
-"""Planner benchmark: fast (rank-one, vectorised) vs reference (rebuild per candidate).
+"""Planner benchmark: the service's decision against its floor, and the fast scoring
+against the reference (rebuild per candidate).
 
-Builds a 120-step paper-2016 state by simulating the scenario (true path driven by the
-guarded uncertainty-d planner, bounded-uniform motion and bearing noise, pseudo-linear
-estimate), adds a (u_K, s) joint covariance from the linearised batch factor graph, then
-times a full 360-candidate scoring per family on both paths.
+    python benchmarks/planner.py [--steps 1000] [--rounds 400]
 
-Prints a table and, as the last line, one JSON object:
-``{"speedup", "fast_us", "same_choice", "fast_us_by_family", "reference_us_by_family", ...}``
-where ``fast_us`` is the worst family's median microseconds per 360-candidate scoring and
-``speedup`` the smallest per-family ratio reference/fast. Targets: speedup >= 100, fast_us <= 500.
+1. **The service's decision** (``service_plan_us``): a ServiceCore in process (no Zenoh,
+   a real journal; step.py's rover, paper-2016, ``lag`` 5) is driven for ``--steps``
+   bearings (K = 1000), then ``ServiceCore.plan`` — from the estimator's state to the
+   heading: knowledge, guard, 360 candidates and the refinement, posterior-d — is timed,
+   interleaved round by round with its floor: the same 360 candidates scored by one
+   minimal numpy expression (the posterior-d criterion, constants precomputed, argmin; no
+   guard, no refinement). ``floor_ratio`` = service / floor, both p50 of the same run.
+   GraphEstimator.joint_covariance (a GTSAM joint marginal query) is timed beside it
+   (``joint_query_us``) and, the estimator's answer held for the step,
+   ``service_plan_us_given_joint``.
+   The same decision with 9 other vehicles moving (their pending targets predicted as
+   measured): ``plan_us_10_vehicles / plan_us_1_vehicle``. expected-d in the service at
+   360 candidates: ``expected_plan_ms``. ``same_as_reference``: the service's decision
+   equals the tests' reference path (tests/planner_reference.py) on that state.
+2. **Fast vs reference scoring** on a 120-step paper-2016 state (true path driven by the
+   guarded uncertainty-d planner, bounded-uniform noise, pseudo-linear estimate, a (u_K, s)
+   joint from the linearised batch graph): a full 360-candidate scoring per family on both
+   paths (``speedup``, ``fast_us``, ``same_choice``), and one whole plan of the horizon
+   rules (``plan_us_by_rule``).
+
+Prints a table and, as the last line, one JSON object with those keys. Targets:
+service_plan_us <= 150, floor_ratio <= 4, expected_plan_ms <= 5,
+plan_us_10_vehicles / plan_us_1_vehicle <= 1.3; speedup >= 100, fast_us <= 500.
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import json
 import math
 import sys
+import tempfile
 from pathlib import Path
 import time
 
@@ -25,7 +45,7 @@ from robustloc.errors import ObservabilityError
 from robustloc.graphs.criteria import NAMES, Criterion, pseudo_linear_estimate
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import azimuth, azimuth_gradient, motion_step, wrap_angle
-from robustloc.graphs.policy import LOOKAHEAD_HORIZON
+from robustloc.graphs.policy import LOOKAHEAD_HORIZON, knowledge_from_estimator, next_heading, parse_rule
 from robustloc.graphs.planner import (
     PlannerState,
     candidate_headings,
@@ -34,8 +54,13 @@ from robustloc.graphs.planner import (
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from planner_reference import reference_scores  # noqa: E402  (the tests' slow reference path)
-from robustloc.sim.scenarios import Scenario, load_scenario
+from planner_reference import plan_heading_reference, reference_scores  # noqa: E402  (the tests' reference path)
+from robustloc.service.journal import Journal  # noqa: E402
+from robustloc.service.vehicles import Phase  # noqa: E402
+from robustloc.sim.scenarios import Scenario, load_scenario  # noqa: E402
+from step import Rover  # noqa: E402  (benchmarks/step.py: the service's step in process)
+
+OTHERS = 9
 
 
 def graph_joint_covariance(scn: Scenario, positions: np.ndarray, source: np.ndarray) -> np.ndarray:
@@ -104,7 +129,116 @@ def _median_us(fn, repeats: int) -> float:
     return 1e6 * float(np.median(times))
 
 
+def posterior_floor(know, candidates: int = 360):
+    """The floor: posterior-d of ``candidates`` headings in one minimal numpy expression,
+    every constant precomputed; returns a function giving the grid's best index."""
+    a = candidate_headings(candidates)
+    p = know.joint_cov
+    e = p[:2, :2] - p[:2, 2:] - p[2:, :2] + p[2:, 2:]
+    d, sig = p[2:, 2:] - p[2:, :2], p[2:, 2:]
+    (e11, e12), (_, e22) = e.tolist()
+    (d11, d12), (d21, d22) = d.tolist()
+    (s11, s12), (_, s22) = sig.tolist()
+    sx, sy = (float(v) for v in know.source)
+    cx, cy = (float(v) for v in know.current)
+    r, vm = know.step, know.bearing_std ** 2
+    vr, vt = (r * know.motion.step_rel_std) ** 2, (r * know.motion.heading_std) ** 2
+
+    def floor() -> int:
+        c, sn = np.cos(a), np.sin(a)
+        dx, dy = sx - (cx + r * c), sy - (cy + r * sn)
+        rho2 = dx * dx + dy * dy
+        gx, gy = -dy / rho2, dx / rho2
+        cc, ss, cs = c * c, sn * sn, c * sn
+        q11, q12, q22 = vr * cc + vt * ss, (vr - vt) * cs, vr * ss + vt * cc
+        inv = 1.0 / ((e11 + q11) * gx * gx + 2.0 * (e12 + q12) * gx * gy + (e22 + q22) * gy * gy + vm)
+        px, py = d11 * gx + d12 * gy, d21 * gx + d22 * gy
+        a11, a12, a22 = s11 - px * px * inv, s12 - px * py * inv, s22 - py * py * inv
+        return int(np.argmin(a11 * a22 - a12 * a12))
+
+    return floor
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def service_decision(steps: int, rounds: int) -> dict:
+    """Part 1 of the module docstring."""
+    with tempfile.TemporaryDirectory(prefix="robustloc-planner-") as tmp, Journal(Path(tmp) / "j.db") as journal:
+        rover = Rover(journal, "posterior-d", lag=5, vehicles=tuple(range(1, 2 + OTHERS)))
+        while len(rover.core.est.bearings) < steps:
+            rover.step()
+        core, est = rover.core, rover.core.est
+        vs, others = core.vehicles[1], [core.vehicles[v] for v in range(2, 2 + OTHERS)]
+        rule = parse_rule(core.config.criterion, guard=core.config.guard, candidates=core.config.candidates,
+                          refine=core.config.refine)
+        sc = core.mission_model
+        know = knowledge_from_estimator(est, core.snapshot, 1, rule, step=core._step(), motion=sc.motion_noise,
+                                        bearing_std=sc.bearing_std, model_sigma=sc.model_sigma)
+        floor = posterior_floor(know)
+        rng = np.random.default_rng(3)
+        targets = [tuple(know.current + rng.uniform(-0.5, 0.5, 2)) for _ in others]
+
+        def moving(on: bool) -> None:
+            for o, t in zip(others, targets):
+                o.target, o.phase = (t, Phase.MOVING) if on else (None, Phase.IDLE)
+
+        expected = dataclasses.replace(core.config, criterion="expected-d")
+        joint_query = est.joint_covariance
+        held = joint_query(1)
+        times: dict[str, list[float]] = {k: [] for k in ("service", "floor", "joint", "given_joint", "one", "ten",
+                                                          "expected")}
+        for i in range(rounds):
+            times["service"].append(_timed(lambda: core.plan(vs)))
+            times["floor"].append(_timed(floor))
+            times["joint"].append(_timed(lambda: joint_query(1)))
+            est.joint_covariance = lambda v: held.copy()      # the estimator's answer held for the step
+            try:
+                times["given_joint"].append(_timed(lambda: core.plan(vs)))
+                times["one"].append(_timed(lambda: core.plan(vs)))
+                moving(True)
+                times["ten"].append(_timed(lambda: core.plan(vs)))
+                moving(False)
+            finally:
+                del est.joint_covariance
+            if i % 20 == 0:
+                t0 = time.process_time()
+                core.plan(vs, config=expected)
+                times["expected"].append(time.process_time() - t0)
+        heading, _label, _score = core.plan(vs)
+        grid_best = candidate_headings(360)[floor()]
+        ref = plan_heading_reference(PlannerState(know.positions, know.azimuths, know.source, know.current,
+                                                  know.step, know.motion, know.bearing_std, know.model_sigma,
+                                                  know.joint_cov),
+                                     rule.criterion, candidates=360, refine=True, guard=TrapGuard())
+        same = heading == next_heading(know, rule).heading == ref.heading
+    p50 = {k: 1e6 * float(np.median(v)) for k, v in times.items()}
+    return {"service_plan_us": round(p50["service"], 1), "floor_us": round(p50["floor"], 1),
+            "floor_ratio": round(p50["service"] / p50["floor"], 2), "joint_query_us": round(p50["joint"], 1),
+            "service_plan_us_given_joint": round(p50["given_joint"], 1),
+            "floor_ratio_given_joint": round(p50["given_joint"] / p50["floor"], 2),
+            "plan_us_1_vehicle": round(p50["one"], 1), "plan_us_10_vehicles": round(p50["ten"], 1),
+            "plan_us_10_vehicles / plan_us_1_vehicle": round(p50["ten"] / p50["one"], 3),
+            "expected_plan_ms": round(p50["expected"] / 1e3, 2), "same_as_reference": bool(same),
+            "bearings": len(est.bearings), "heading": heading,
+            "grid_heading_of_floor": float(grid_best)}
+
+
 def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=1000, help="bearings in the service's estimator (K)")
+    ap.add_argument("--rounds", type=int, default=400, help="interleaved timing rounds")
+    args = ap.parse_args()
+    service = service_decision(args.steps, args.rounds)
+    print(f"the service's decision, K = {service['bearings']} bearings, posterior-d, guard, 360 candidates + "
+          f"refinement (p50 of {args.rounds} interleaved rounds):")
+    for key in ("service_plan_us", "floor_us", "floor_ratio", "joint_query_us", "service_plan_us_given_joint",
+                "floor_ratio_given_joint", "plan_us_1_vehicle", "plan_us_10_vehicles",
+                "plan_us_10_vehicles / plan_us_1_vehicle", "expected_plan_ms", "same_as_reference"):
+        print(f"  {key:42s}{service[key]}")
     scn = load_scenario("paper-2016")
     state = simulate_state(scn, steps=120, seed=0)
     headings = candidate_headings(360)
@@ -144,7 +278,8 @@ def main() -> int:
         plan_us[label] = _median_us(plan, 30)
         print(f"one {label} plan (horizon {LOOKAHEAD_HORIZON}, 360 candidates + refinement): {plan_us[label]:.0f} us")
     speedup = min(ref_us[f] / fast_us[f] for f in fast_us)
-    print(json.dumps({"speedup": round(speedup, 1), "fast_us": round(max(fast_us.values()), 1),
+    print(json.dumps({**{k: v for k, v in service.items() if k not in ("heading", "grid_heading_of_floor")},
+                      "speedup": round(speedup, 1), "fast_us": round(max(fast_us.values()), 1),
                       "same_choice": bool(same), "candidates": 360, "steps": state.n_bearings,
                       "fast_us_by_family": {k: round(v, 1) for k, v in fast_us.items()},
                       "reference_us_by_family": {k: round(v, 0) for k, v in ref_us.items()},

@@ -50,10 +50,11 @@ class Recorder:
 
 
 class Rover:
-    def __init__(self, journal: Journal, criterion: str, lag: int = 10) -> None:
+    def __init__(self, journal: Journal, criterion: str, lag: int = 10, vehicles: tuple[int, ...] = (1,)) -> None:
+        """Vehicle 1 is driven; the others of ``vehicles`` are configured and stay silent."""
         self.out = Recorder()
         self.now = 100.0
-        config = ServiceConfig(vehicles=(1,), journal=str(journal.path), criterion=criterion, max_steps=0, lag=lag)
+        config = ServiceConfig(vehicles=vehicles, journal=str(journal.path), criterion=criterion, max_steps=0, lag=lag)
         self.core = ServiceCore(config, journal, self.out, clock=lambda: self.now)
         self.mav = mavlink2.MAVLink(None, 1, 1)
         self.rng = np.random.default_rng(1)

@@ -216,22 +216,28 @@ def usable_estimate(know: Knowledge) -> bool:
     """An estimate exists, is finite, lies ahead of the vehicle's latest bearing (not
     behind it) and off the vehicle's current position."""
     s = know.source
-    if s is None or know.own_azimuth is None or not np.all(np.isfinite(s)) or know.positions.shape[0] < 2:
+    if s is None or know.own_azimuth is None or know.positions.shape[0] < 2:
         return False
-    d = s - know.own_position
+    sx, sy = float(s[0]), float(s[1])
+    if not (math.isfinite(sx) and math.isfinite(sy)):
+        return False
     m = float(know.own_azimuth)
-    return float(d[0] * math.cos(m) + d[1] * math.sin(m)) > 0.0 and float(np.hypot(*(s - know.current))) > 0.0
+    ahead = (sx - float(know.own_position[0])) * math.cos(m) + (sy - float(know.own_position[1])) * math.sin(m)
+    return ahead > 0.0 and math.hypot(sx - float(know.current[0]), sy - float(know.current[1])) > 0.0
 
 
-def predicted_update(joint: np.ndarray, source: np.ndarray, at: np.ndarray, sigma: float) -> np.ndarray:
-    """(u_K, s) covariance after another vehicle's predicted bearing of the source from ``at``
-    (its own position uncertainty is not in ``joint``; first-order Kalman update on s)."""
-    g = azimuth_gradient(source, at)
-    h = np.zeros(4)
-    h[2:] = g
-    s = float(h @ joint @ h) + sigma**2
-    k = joint @ h / s
-    out = joint - np.outer(k, h @ joint)
+def predicted_update(joint: np.ndarray, source: np.ndarray, at, sigma: float) -> np.ndarray:
+    """(u_K, s) covariance after other vehicles' predicted bearings of the source from ``at``
+    ((2,) or (P, 2); their own position uncertainty is not in ``joint``): the first-order
+    Kalman update of all P at once, O(1) in P beyond one gradient each. With
+    ``Y = sum_i g_i g_i^T / sigma^2`` (what the bearings tell about s) and C = P[:, s],
+    ``P+ = P - C (I + Y P_ss)^-1 Y C^T`` (the push-through form of
+    ``P - P H^T (H P H^T + sigma^2 I)^-1 H P`` with H = [0, G])."""
+    g = azimuth_gradient(source, np.asarray(at, dtype=float).reshape(-1, 2))   # (P, 2)
+    y = (g.T @ g) / sigma**2
+    c = joint[:, 2:]
+    gain = np.linalg.solve(np.eye(2) + y @ joint[2:, 2:], y)
+    out = joint - c @ gain @ c.T
     return 0.5 * (out + out.T)
 
 
@@ -275,11 +281,10 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     positions, azimuths = know.positions, know.azimuths
     pending = np.asarray(know.pending, dtype=float).reshape(-1, 2)
     if len(pending):
-        positions = np.vstack([positions, pending])
-        azimuths = np.append(azimuths, azimuth(source, pending))
+        positions = np.concatenate([positions, pending])
+        azimuths = np.concatenate([azimuths, azimuth(source, pending).reshape(-1)])
         if joint is not None:
-            for tgt in pending:
-                joint = predicted_update(joint, source, tgt, know.bearing_std)
+            joint = predicted_update(joint, source, pending, know.bearing_std)
     weights = {"motion": know.motion, "bearing_std": know.bearing_std, "model_sigma": know.model_sigma}
     if rule.family == "paper":
         weights = PAPER_UNSCALED
@@ -293,6 +298,21 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     return Decision(float(res.heading), float(res.score), res.criterion.key, mode)
 
 
+def _own_bearings(vehicles: np.ndarray, vehicle: int, window: int = 64) -> tuple[int | None, int | None]:
+    """Indices of ``vehicle``'s first and latest bearing in the log's vehicle column, or
+    (None, None): looked for in the first and the last ``window`` rows before the whole
+    column (so O(1) while the vehicles take turns)."""
+    head = np.flatnonzero(vehicles[:window] == vehicle)
+    if head.size == 0:
+        mine = np.flatnonzero(vehicles == vehicle)
+        return (None, None) if mine.size == 0 else (int(mine[0]), int(mine[-1]))
+    n = vehicles.shape[0]
+    tail = np.flatnonzero(vehicles[max(n - window, 0):] == vehicle)
+    if tail.size:
+        return int(head[0]), max(n - window, 0) + int(tail[-1])
+    return int(head[0]), int(np.flatnonzero(vehicles == vehicle)[-1])
+
+
 def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, step: float, motion: MotionNoise,
                              bearing_std: float, model_sigma: float = 0.0, pending=(),
                              reference_range: float | None = None) -> Knowledge:
@@ -304,12 +324,11 @@ def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, s
     rule = parse_rule(rule)
     positions, azimuths = est.bearing_arrays()
     pose = est.pose(vehicle)
-    rows = est.bearings.array
-    mine = np.flatnonzero(rows[:, 0] == vehicle)
+    first, last = _own_bearings(est.bearings.array[:, 0], vehicle)
     own_pos = own_az = first_az = None
-    if mine.size:
-        own_pos, own_az = positions[int(mine[-1])].copy(), float(azimuths[int(mine[-1])])
-        first_az = float(azimuths[int(mine[0])])
+    if last is not None:
+        own_pos, own_az = positions[last].copy(), float(azimuths[last])
+        first_az = float(azimuths[first])
     source = None if snapshot is None or snapshot.source is None else np.asarray(snapshot.source, dtype=float)
     joint = est.joint_covariance(vehicle) if rule.needs_joint and source is not None else None
     return Knowledge(positions=positions, azimuths=azimuths, current=np.asarray(pose[:2], dtype=float),
