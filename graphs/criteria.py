@@ -67,7 +67,7 @@ def _finite_array(value, name: str, shape_tail: tuple[int, ...] | None = None, n
         raise InputError(f"{name} must have {ndim} dimension(s), got shape {a.shape}")
     if shape_tail is not None and a.shape[a.ndim - len(shape_tail):] != shape_tail:
         raise InputError(f"{name} must have trailing shape {shape_tail}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise InputError(f"{name} must be finite")
     return a
 
@@ -134,8 +134,8 @@ def angular_spread(azimuths, *, directed: bool = False) -> float:
     period = 2.0 * np.pi
     scale = 1.0 if directed else 2.0               # lines: double the angles
     a = np.sort(np.mod(m * scale, period))
-    gaps = np.diff(np.concatenate([a, a[:1] + period]))
-    return float((period - gaps.max()) / scale)
+    widest = max(float((a[1:] - a[:-1]).max()), float(a[0] + period - a[-1]))   # gaps, the wrap-around last
+    return float((period - widest) / scale)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -42,7 +42,6 @@ from robustloc.graphs.criteria import (
     NAMES,
     check_criterion_names,
     covariance_criteria_2x2,
-    eig2x2,
     information_criteria_2x2,
     Criterion,
     UncertaintyParts,
@@ -62,13 +61,15 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 
 def _checked(value, name: str, shape: tuple, copy: bool = True) -> np.ndarray:
-    """``value`` as a finite float array of ``shape`` (None: any length, the K bearings),
-    read-only (a copy unless ``copy`` is False), or InputError."""
+    """``value`` as a finite float array of ``shape`` (a leading None: any length, the K
+    bearings), read-only (a copy unless ``copy`` is False), or InputError."""
     try:
         a = np.array(value, dtype=float, copy=copy or None)
     except (TypeError, ValueError) as exc:
         raise InputError(f"PlannerState.{name} must be numeric") from exc
-    if a.ndim != len(shape) or any(want is not None and got != want for got, want in zip(a.shape, shape)):
+    if shape[0] is None and a.ndim:
+        shape = (a.shape[0],) + shape[1:]
+    if a.shape != shape:
         expected = tuple("K" if want is None else want for want in shape)
         raise InputError(f"PlannerState.{name} has shape {a.shape}, expected {expected}")
     if not np.isfinite(a).all():
@@ -107,17 +108,21 @@ class PlannerState:
             raise InputError("PlannerState: positions and azimuths must have the same length K >= 1")
         if not isinstance(self.motion, MotionNoise):
             raise InputError("PlannerState.motion must be a MotionNoise")
-        for name, positive in (("step", True), ("bearing_std", True), ("model_sigma", False)):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 or (positive and v == 0):
+        for name, v, positive in (("step", self.step, True), ("bearing_std", self.bearing_std, True),
+                                  ("model_sigma", self.model_sigma, False)):
+            if type(v) is not float and (not isinstance(v, (int, float)) or isinstance(v, bool)) \
+                    or not math.isfinite(v) or v < 0 or (positive and v == 0):
                 raise InputError(f"PlannerState.{name} must be a finite {'positive' if positive else 'non-negative'} number, got {v!r}")
-            object.__setattr__(self, name, float(v))
+            if type(v) is not float:
+                object.__setattr__(self, name, float(v))
         if self.joint_cov is not None:
             p = _checked(self.joint_cov, "joint_cov", (4, 4), copy=False)
-            ap = np.abs(p)   # np.allclose(p, p.T, rtol=1e-9, atol=...) without its overhead
-            if not np.all(np.abs(p - p.T) <= 1e-15 * max(1.0, float(ap.max())) + 1e-9 * ap.T):
-                raise InputError("PlannerState.joint_cov must be symmetric")
-            object.__setattr__(self, "joint_cov", _readonly(0.5 * (p + p.T)))
+            if not (p == p.T).all():
+                ap = np.abs(p)   # np.allclose(p, p.T, rtol=1e-9, atol=...) without its overhead
+                if not (np.abs(p - p.T) <= 1e-15 * max(1.0, float(ap.max())) + 1e-9 * ap.T).all():
+                    raise InputError("PlannerState.joint_cov must be symmetric")
+                p = 0.5 * (p + p.T)                     # (exactly symmetric p: the same, bit for bit)
+            object.__setattr__(self, "joint_cov", _readonly(p))
 
     @property
     def n_bearings(self) -> int:
@@ -278,10 +283,11 @@ def _guard_setup(state: PlannerState, criterion: Criterion, guard: TrapGuard):
     """(criterion actually used, sigma_max, info dict)."""
     d = state.source - state.current
     rng = float(math.hypot(d[0], d[1]))
-    cov = state.source_covariance
+    cov = state.joint_cov[2:, 2:] if state.joint_cov is not None else state.uncertainty_covariance
     a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
     if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
-        sigma_max = math.sqrt(max(float(eig2x2(a, b, c)[0]), 0.0))
+        half = 0.5 * (a - c)                          # criteria.eig2x2's largest eigenvalue, on floats
+        sigma_max = math.sqrt(max(0.5 * (a + c) + math.sqrt(half * half + b * b), 0.0))
     else:
         sigma_max = math.inf
     # the spread of bearing lines only grows with more bearings, so for the warm-up test
@@ -315,6 +321,25 @@ def _refine_offsets(width: float) -> np.ndarray:
     return off
 
 
+_REFINE_GRIDS: dict[int, tuple[np.ndarray, ...]] = {}
+
+
+def _refine_grids(n: int) -> tuple[np.ndarray, ...]:
+    """The offsets of the REFINE_ROUNDS refinement grids around the best of ``n``
+    candidates: +-2 pi / n in 20 steps, then each round 10 times finer (cached per n)."""
+    grids = _REFINE_GRIDS.get(n)
+    if grids is None:
+        width, out = 2.0 * np.pi / n, []
+        for _ in range(REFINE_ROUNDS):
+            out.append(_refine_offsets(width))
+            out[-1].setflags(write=False)
+            width /= 10.0
+        grids = tuple(out)
+        if len(_REFINE_GRIDS) < 64:
+            _REFINE_GRIDS[n] = grids
+    return grids
+
+
 def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
     if scorer is candidate_scores and _kernel is not None:
         return _choose_compiled(state, criterion, headings, guard, sigma_max, refine)
@@ -326,16 +351,14 @@ def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
     best = criterion.best_index(scores if fallback else masked)
     heading, score = float(headings[best]), float(scores[best])
     if refine and not fallback:
-        width = 2.0 * np.pi / headings.size
-        for _ in range(REFINE_ROUNDS):
-            fine = heading + _refine_offsets(width)
+        for offsets in _refine_grids(headings.size):
+            fine = heading + offsets
             fs = scorer(state, criterion.family, fine, names)[criterion.name]
             ok = guard.feasible(fine, state.current, state.source, state.step, sigma_max) & np.isfinite(fs)
             if ok.any():
                 j = criterion.best_index(np.where(ok, fs, np.nan))
                 if criterion.better(float(fs[j]), score):
                     heading, score = float(fine[j]), float(fs[j])
-            width /= 10.0
     heading = wrap_angle(heading)
     return heading, score, scores, int(np.count_nonzero(allowed)), fallback
 
@@ -410,14 +433,12 @@ def _choose_compiled(state, criterion, headings, guard, sigma_max, refine):
         criterion.best_index(scores)                 # raises: no finite score
     heading, score = float(headings[best]), float(scores[best])
     if refine and not fallback:
-        width = 2.0 * np.pi / headings.size
         fs = np.empty(_REFINE_STEPS.size)
-        for _ in range(REFINE_ROUNDS):
-            fine = heading + _refine_offsets(width)
+        for offsets in _refine_grids(headings.size):
+            fine = heading + offsets
             j, _, _ = _kernel.choose(np.cos(fine), np.sin(fine), fs, family, name, maximise, terms, gterms)
-            if j >= 0 and criterion.better(float(fs[j]), score):
+            if j >= 0 and criterion.better(fs[j], score):
                 heading, score = float(fine[j]), float(fs[j])
-            width /= 10.0
     return wrap_angle(heading), score, scores, n_allowed, fallback
 
 

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -106,23 +107,23 @@ class Rule:
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 3:
             raise InputError(f"Rule.candidates must be an integer >= 3, got {self.candidates!r}")
 
-    @property
+    @cached_property
     def family(self) -> str:
         """"identification" / "uncertainty" / "posterior" / "lookahead" / "expected" / "paper" / "baseline"."""
         return "baseline" if self.name in BASELINES else self.name.partition("-")[0]
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         """Bearings scored ahead: LOOKAHEAD_HORIZON for the lookahead and expected families, else 1."""
         return LOOKAHEAD_HORIZON if self.family in AHEAD_FAMILIES else 1
 
-    @property
+    @cached_property
     def scored_bearings(self) -> int:
         """Predicted bearings scored per candidate heading: the horizon, times the
         EXPECTATION_HYPOTHESES of the expected family (the planner's work per candidate)."""
         return self.horizon * (EXPECTATION_HYPOTHESES if self.family == "expected" else 1)
 
-    @property
+    @cached_property
     def criterion(self):
         """The planner criterion (graphs.criteria.Criterion), None for a baseline."""
         if self.family == "baseline":
@@ -132,7 +133,7 @@ class Rule:
         fam, _, crit = self.name.partition("-")
         return parse_criterion(("posterior" if fam in AHEAD_FAMILIES else fam) + "-" + crit)
 
-    @property
+    @cached_property
     def needs_joint(self) -> bool:
         """True when the rule reads the (u_K, s) joint covariance (posterior, lookahead, expected)."""
         return self.family in ("posterior",) + AHEAD_FAMILIES
@@ -234,9 +235,14 @@ def predicted_update(joint: np.ndarray, source: np.ndarray, at, sigma: float) ->
     ``P+ = P - C (I + Y P_ss)^-1 Y C^T`` (the push-through form of
     ``P - P H^T (H P H^T + sigma^2 I)^-1 H P`` with H = [0, G])."""
     g = azimuth_gradient(source, np.asarray(at, dtype=float).reshape(-1, 2))   # (P, 2)
-    y = (g.T @ g) / sigma**2
+    (y11, y12), (_, y22) = ((g.T @ g) / sigma**2).tolist()
+    (p11, p12), (_, p22) = joint[2:, 2:].tolist()
+    # (I + Y P_ss)^-1 Y on floats (2x2, closed form)
+    a11, a12, a21, a22 = 1.0 + y11 * p11 + y12 * p12, y11 * p12 + y12 * p22, y12 * p11 + y22 * p12, 1.0 + y12 * p12 + y22 * p22
+    det = a11 * a22 - a12 * a21
+    gain = np.array([[a22 * y11 - a12 * y12, a22 * y12 - a12 * y22],
+                     [a11 * y12 - a21 * y11, a11 * y22 - a21 * y12]]) / det
     c = joint[:, 2:]
-    gain = np.linalg.solve(np.eye(2) + y @ joint[2:, 2:], y)
     out = joint - c @ gain @ c.T
     return 0.5 * (out + out.T)
 
