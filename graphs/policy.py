@@ -161,11 +161,22 @@ def canonical_rule_name(name) -> str:
                      f"or a baseline ({', '.join(BASELINES)})")
 
 
+_RULES: dict[tuple, Rule] = {}
+
+
 def parse_rule(name, *, guard: bool = True, candidates: int = 360, refine: bool = True) -> Rule:
-    """``"lookahead-d"`` -> Rule; a Rule passes through unchanged."""
+    """``"lookahead-d"`` -> Rule; a Rule passes through unchanged. (Rules are frozen: the
+    same arguments give one shared Rule.)"""
     if isinstance(name, Rule):
         return name
-    return Rule(name, guard=guard, candidates=candidates, refine=refine)
+    key = (name, guard, candidates, refine)
+    plain = type(name) is str and type(guard) is bool and type(candidates) is int and type(refine) is bool
+    rule = _RULES.get(key) if plain else None
+    if rule is None:
+        rule = Rule(name, guard=guard, candidates=candidates, refine=refine)
+        if plain and len(_RULES) < 256:
+            _RULES[key] = rule
+    return rule
 
 
 @dataclass(frozen=True, eq=False)
@@ -308,15 +319,15 @@ def _own_bearings(vehicles: np.ndarray, vehicle: int, window: int = 64) -> tuple
     """Indices of ``vehicle``'s first and latest bearing in the log's vehicle column, or
     (None, None): looked for in the first and the last ``window`` rows before the whole
     column (so O(1) while the vehicles take turns)."""
-    head = np.flatnonzero(vehicles[:window] == vehicle)
+    head = (vehicles[:window] == vehicle).nonzero()[0]
     if head.size == 0:
-        mine = np.flatnonzero(vehicles == vehicle)
+        mine = (vehicles == vehicle).nonzero()[0]
         return (None, None) if mine.size == 0 else (int(mine[0]), int(mine[-1]))
-    n = vehicles.shape[0]
-    tail = np.flatnonzero(vehicles[max(n - window, 0):] == vehicle)
+    start = max(vehicles.shape[0] - window, 0)
+    tail = (vehicles[start:] == vehicle).nonzero()[0]
     if tail.size:
-        return int(head[0]), max(n - window, 0) + int(tail[-1])
-    return int(head[0]), int(np.flatnonzero(vehicles == vehicle)[-1])
+        return int(head[0]), start + int(tail[-1])
+    return int(head[0]), int((vehicles == vehicle).nonzero()[0][-1])
 
 
 def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, step: float, motion: MotionNoise,
