@@ -53,11 +53,13 @@ def azimuth(source, position):
     return float(m) if np.ndim(m) == 0 else m
 
 
+_TURN = np.array([-1.0, 1.0])    # (d_y, d_x) * _TURN = [-d_y, d_x], exactly
+
+
 def azimuth_gradient(source, position):
     """``g = dm/ds = [-d_y, d_x] / rho^2`` with ``d = s - u``; ``dm/du = -g``."""
     d = np.asarray(source, dtype=float) - np.asarray(position, dtype=float)
-    rho2 = np.sum(d * d, axis=-1, keepdims=True)
-    return np.stack([-d[..., 1], d[..., 0]], axis=-1) / rho2
+    return (d[..., ::-1] * _TURN) / (d * d).sum(axis=-1, keepdims=True)
 
 
 def body_bearing(source, pose):
