@@ -25,6 +25,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <string.h>
 
 static double clip0(double x) { return x < 0.0 ? 0.0 : x; }   /* np.maximum(x, 0): NaN stays NaN */
 
@@ -161,9 +162,94 @@ done:
     return result;
 }
 
+/* leg(cos, sin, out, name, terms, points, weights, priors, horizon): graphs/planner.py's
+ * leg_scores for one criterion, candidate by candidate and hypothesis by hypothesis, the
+ * numpy recursion's operations in its order (so the same scores bit for bit).
+ * terms (float64): var_r, var_t, step, var_m, floor; points (J, 2), weights (J,), priors
+ * (J, 4, 4) float64, C order. */
+static PyObject *leg(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "leg(cos, sin, out, name, terms, points, weights, priors, horizon)");
+        return NULL;
+    }
+    int name = (int)PyLong_AsLong(args[3]);
+    long horizon = PyLong_AsLong(args[8]);
+    if (PyErr_Occurred()) return NULL;
+    if (name < 0 || name > 3 || horizon < 1) {
+        PyErr_SetString(PyExc_ValueError, "name must be 0..3 and horizon >= 1");
+        return NULL;
+    }
+    Py_buffer v[7];
+    const int idx[7] = {0, 1, 2, 4, 5, 6, 7};
+    int got = 0;
+    for (; got < 7; got++)
+        if (get(args[idx[got]], &v[got], got == 2, "array") < 0) break;
+    PyObject *result = NULL;
+    if (got < 7) goto done;
+    const Py_ssize_t n = v[0].len / 8, nj = v[5].len / 8;
+    if (v[1].len != v[0].len || v[2].len != v[0].len || v[3].len != 8 * 5 || v[4].len != 16 * nj
+        || v[6].len != 16 * 8 * nj || nj < 1) {
+        PyErr_SetString(PyExc_ValueError, "leg: inconsistent lengths");
+        goto done;
+    }
+    const double *ca = v[0].buf, *sa = v[1].buf, *t = v[3].buf, *pts = v[4].buf, *w = v[5].buf, *pri = v[6].buf;
+    double *out = v[2].buf;
+    const double var_r = t[0], var_t = t[1], step = t[2], var_m = t[3], floor_ = t[4];
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double c = ca[i], s = sa[i];
+        const double cc = c * c, ss = s * s, cs = c * s;
+        const double q11 = var_r * cc + var_t * ss, q12 = (var_r - var_t) * cs, q22 = var_r * ss + var_t * cc;
+        double total = 0.0;
+        for (Py_ssize_t j = 0; j < nj; j++) {
+            double p[4][4];
+            memcpy(p, pri + 16 * j, sizeof p);
+            const double px = pts[2 * j], py = pts[2 * j + 1];
+            for (long k = 1; k <= horizon; k++) {
+                p[0][0] += q11;
+                p[0][1] += q12;
+                p[1][0] += q12;
+                p[1][1] += q22;
+                const double kr = (double)k * step;
+                const double dx = px - kr * c, dy = py - kr * s;
+                double r2 = dx * dx + dy * dy;
+                if (r2 < floor_) r2 = floor_;                      /* np.maximum: NaN stays */
+                const double inv_rho2 = 1.0 / r2;
+                const double gx = -dy * inv_rho2, gy = dx * inv_rho2;
+                double dd[4][2], ph[4];
+                for (int a = 0; a < 4; a++) {
+                    dd[a][0] = p[a][2] - p[a][0];
+                    dd[a][1] = p[a][3] - p[a][1];
+                    ph[a] = dd[a][0] * gx + dd[a][1] * gy;
+                }
+                const double e11 = dd[2][0] - dd[0][0], e12 = dd[2][1] - dd[0][1], e22 = dd[3][1] - dd[1][1];
+                const double h11 = 2.0 * dx * dy * inv_rho2 * inv_rho2;
+                const double h12 = (dy * dy - dx * dx) * inv_rho2 * inv_rho2;
+                const double m11 = h11 * e11 + h12 * e12, m12 = h11 * e12 + h12 * e22;
+                const double m21 = h12 * e11 - h11 * e12, m22 = h12 * e12 - h11 * e22;
+                const double second = 0.5 * (m11 * m11 + 2.0 * m12 * m21 + m22 * m22);
+                const double root = sqrt((ph[2] - ph[0]) * gx + (ph[3] - ph[1]) * gy + var_m + second);
+                for (int a = 0; a < 4; a++) ph[a] /= root;
+                for (int a = 0; a < 4; a++)
+                    for (int b = 0; b < 4; b++) p[a][b] -= ph[a] * ph[b];
+            }
+            const double score = criterion(0, name, p[2][2], p[2][3], p[3][3]);
+            total = j == 0 ? score * w[0] : total + score * w[j];
+        }
+        out[i] = total;
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    for (int a = 0; a < got; a++) PyBuffer_Release(&v[a]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"choose", (PyCFunction)(void (*)(void))choose, METH_FASTCALL,
      "choose(cos, sin, out, family, name, maximise, terms, guard) -> (best allowed, best, allowed count)"},
+    {"leg", (PyCFunction)(void (*)(void))leg, METH_FASTCALL,
+     "leg(cos, sin, out, name, terms, points, weights, priors, horizon): expected leg scores into out"},
     {NULL, NULL, 0, NULL},
 };
 

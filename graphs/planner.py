@@ -584,13 +584,22 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
     """
     names = check_criterion_names(names)
     a = np.asarray(headings, dtype=float).reshape(-1)
-    points, weights, priors = (np.asarray(x, dtype=float) for x in (points, weights, priors))
+    points, weights, priors = (np.ascontiguousarray(x, dtype=float) for x in (points, weights, priors))
+    floor = 1e-24 * max(float(np.sum((state.source - state.current) ** 2)), state.step ** 2)
+    if _kernel is not None:      # the same recursion compiled (graphs/_plankernel.c), bit for bit
+        terms = np.array([(state.step * state.motion.step_rel_std) ** 2, (state.step * state.motion.heading_std) ** 2,
+                          state.step, state.bearing_std ** 2, floor])
+        cos_a, sin_a = np.cos(a), np.sin(a)
+        out = {}
+        for name in names:
+            out[name] = np.empty(a.size)
+            _kernel.leg(cos_a, sin_a, out[name], _NAME_CODES[name], terms, points, weights, priors, horizon)
+        return out
     cos_a, sin_a = np.cos(a)[:, None], np.sin(a)[:, None]
     q11, q12, q22 = state.motion.step_covariance_terms(cos_a, sin_a, state.step)    # (n, 1)
     # P entry-major, (4, 4, n, J): every entry one contiguous array over candidates x hypotheses
     p = np.array(np.broadcast_to(priors.transpose(1, 2, 0)[:, :, None, :], (4, 4, a.size, points.shape[0])))
     var_m = state.bearing_std ** 2
-    floor = 1e-24 * max(float(np.sum((state.source - state.current) ** 2)), state.step ** 2)
     px, py = points[None, :, 0], points[None, :, 1]
     for k in range(1, horizon + 1):
         p[0, 0] += q11
@@ -612,7 +621,12 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
         ph /= np.sqrt((ph[2] - ph[0]) * gx + (ph[3] - ph[1]) * gy + var_m + second)   # / sqrt(S)
         p -= ph[:, None] * ph[None, :]
     crit = covariance_criteria_2x2(p[2, 2], p[2, 3], p[3, 3], names)
-    return {name: crit[name] @ weights for name in names}
+    out = {}
+    for name in names:                    # sum_j w_j crit_j, hypothesis by hypothesis in order
+        out[name] = crit[name][:, 0] * weights[0]
+        for j in range(1, weights.size):
+            out[name] = out[name] + crit[name][:, j] * weights[j]
+    return out
 
 
 def scorer_for(base, horizon: int, lookahead):
