@@ -8,7 +8,7 @@ MAVPROXY ?= MAVProxy>=1.8.70,<1.9
 
 .PHONY: demo test stress bench venv clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml graphs/_plankernel.c
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=/path/to/python3.11)"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip

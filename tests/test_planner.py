@@ -100,6 +100,63 @@ def test_plan_heading_fast_equals_reference_result():
         np.testing.assert_allclose(fast.scores, ref.scores, rtol=1e-9)
 
 
+def test_decision_equals_reference_on_200_random_states():
+    """The decision as the service makes it (guard on, 360 candidates and the refinement)
+    equals the reference path's (every candidate rebuilt from scratch) on 200 random
+    states, the one-step posterior and identification criteria in turn: the same heading,
+    or a tie within the reference's own rounding."""
+    rng = np.random.default_rng(21)
+    crits = [c for c in all_criteria() if c.family != "uncertainty"]
+    ties = 0
+    for i in range(200):
+        state = random_state(rng)
+        crit = crits[i % len(crits)]
+        fast = plan_heading(state, crit, candidates=360, refine=True, guard=TrapGuard())
+        ref = plan_heading_reference(state, crit, candidates=360, refine=True, guard=TrapGuard())
+        assert fast.criterion == ref.criterion and fast.guard_info["allowed"] == ref.guard_info["allowed"]
+        if fast.heading != ref.heading:
+            again = reference_scores(state, fast.criterion.family, [fast.heading, ref.heading])[fast.criterion.name]
+            assert abs(again[0] - again[1]) <= 1e-9 * abs(again[1]), (i, crit, fast.heading, ref.heading)
+            ties += 1
+    assert ties <= 2
+
+
+def test_the_compiled_kernel_is_the_numpy_path_bit_for_bit(monkeypatch):
+    """graphs/_plankernel.c (built by pip) scores, guards and searches exactly as the numpy
+    fast path: the same heading, score, grid scores and guard report, bit for bit, for every
+    criterion, random guards, grid sizes and the refinement; and the expected family's leg
+    recursion gives the same scores bit for bit."""
+    from robustloc.graphs import planner
+
+    kernel = planner._kernel
+    assert kernel is not None, "graphs/_plankernel.c is not built: pip install -e . (make venv)"
+    rng = np.random.default_rng(4)
+    for i in range(60):
+        state = random_state(rng)
+        guard = (TrapGuard(warmup_steps=int(rng.integers(0, 20)), min_spread_deg=float(rng.uniform(0, 30)),
+                           max_relative_sigma=float(rng.uniform(0, 2)), los_exclusion_deg=float(rng.uniform(0, 60)),
+                           standoff_sigmas=float(rng.uniform(0, 5)), min_standoff_steps=float(rng.uniform(0, 40)))
+                 if i % 3 else TrapGuard() if i % 2 else TrapGuard.off())
+        n = int(rng.integers(3, 400)) if i % 4 == 0 else 360
+        for crit in all_criteria():
+            for refine in (False, True):
+                monkeypatch.setattr(planner, "_kernel", kernel)
+                a = plan_heading(state, crit, candidates=n, refine=refine, guard=guard)
+                monkeypatch.setattr(planner, "_kernel", None)
+                b = plan_heading(state, crit, candidates=n, refine=refine, guard=guard)
+                assert (a.heading, a.score, a.guard_info) == (b.heading, b.score, b.guard_info), (i, crit)
+                assert np.array_equal(a.scores, b.scores, equal_nan=True)
+        if i % 2:
+            leg_state = _expected_state(rng)
+            hyp, horizon = expectation_hypotheses(leg_state), int(rng.integers(1, 25))
+            legs = []
+            for k in (kernel, None):
+                monkeypatch.setattr(planner, "_kernel", k)
+                legs.append(leg_scores(leg_state, candidate_headings(n), horizon, *hyp))
+            for name in NAMES:
+                np.testing.assert_array_equal(legs[0][name], legs[1][name])
+
+
 def test_candidates_and_refinement_never_worse():
     h = candidate_headings(360)
     assert h.shape == (360,) and h[-1] == pytest.approx(math.pi) and h[0] > -math.pi

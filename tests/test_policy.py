@@ -12,7 +12,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from robustloc.bridges.messages import Bearing
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import EstimatorConfig
-from robustloc.graphs.models import MotionNoise, azimuth
+from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient
 from robustloc.graphs.policy import (
     BASELINES,
     LOOKAHEAD_HORIZON,
@@ -163,6 +163,24 @@ def test_pending_moves_are_predicted_bearings():
     h = np.r_[0.0, 0.0, g]
     ref = np.linalg.inv(np.linalg.inv(joint) + np.outer(h, h) / 0.01)
     assert np.allclose(out, ref, atol=1e-12)
+    # several vehicles' pending bearings in one update: the information form of all of them,
+    # and the same as one update after another
+    rng = np.random.default_rng(8)
+    for p in range(1, 10):
+        a = rng.normal(size=(4, 4))
+        joint = a @ a.T * 1e-3 + np.eye(4) * 1e-4
+        at = src + rng.uniform(-2.0, 2.0, (p, 2))
+        info = np.linalg.inv(joint)
+        one_by_one = joint
+        for u in at:
+            g = azimuth_gradient(src, u)
+            info = info + np.outer(np.r_[0.0, 0.0, g], np.r_[0.0, 0.0, g]) / 0.01
+            one_by_one = predicted_update(one_by_one, src, u, 0.1)
+        both = predicted_update(joint, src, at, 0.1)
+        scale = np.abs(joint).max()
+        assert np.abs(both - np.linalg.inv(info)).max() <= 1e-12 * scale
+        assert np.abs(both - one_by_one).max() <= 1e-12 * scale
+        assert np.array_equal(both, both.T)
     k0 = _know(joint_cov=joint, positions=np.zeros((12, 2)) + np.arange(12)[:, None] * [0.01, 0.0],
                azimuths=np.linspace(1.5, 1.6, 12), current=np.array([0.11, 0.0]), own_position=np.array([0.11, 0.0]),
                own_azimuth=1.6)
