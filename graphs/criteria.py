@@ -119,16 +119,17 @@ def pseudo_linear_estimate(positions, azimuths, weights=None) -> np.ndarray:
     return np.linalg.solve(normal, rhs)
 
 
-def angular_spread(azimuths, *, directed: bool = False) -> float:
+def angular_spread(azimuths, *, directed: bool = False, checked: bool = False) -> float:
     """Angular spread of a set of bearings, rad.
 
     The width of the smallest arc containing every bearing. With ``directed=False`` (default)
     bearings are taken as *lines* (m and m + pi are the same line, which is what matters for
     triangulating the source), so the spread lies in [0, pi); two bearings 90 deg apart give
     pi/2, 170 deg apart give 10 deg. With ``directed=True`` the azimuths themselves are used,
-    spread in [0, 2 pi). Fewer than two bearings give 0.
+    spread in [0, 2 pi). Fewer than two bearings give 0. ``checked``: ``azimuths`` is
+    already a finite float array (no check).
     """
-    m = _finite_array(azimuths, "azimuths").reshape(-1)
+    m = azimuths.reshape(-1) if checked else _finite_array(azimuths, "azimuths").reshape(-1)
     if m.size < 2:
         return 0.0
     period = 2.0 * np.pi

@@ -124,6 +124,26 @@ class PlannerState:
                 p = 0.5 * (p + p.T)                     # (exactly symmetric p: the same, bit for bit)
             object.__setattr__(self, "joint_cov", _readonly(p))
 
+    @classmethod
+    def from_checked(cls, positions, azimuths, source, current, step: float, motion: MotionNoise,
+                     bearing_std: float, model_sigma: float, joint_cov) -> "PlannerState":
+        """A state from arrays already known to be finite float64 of the right shapes (the
+        estimator's, as :func:`robustloc.graphs.policy.knowledge_from_estimator` reads them):
+        no O(K) checks or copies (the arrays are made read-only in place); the joint is
+        symmetrised as the checked constructor does."""
+        self = object.__new__(cls)
+        for a in (positions, azimuths, source, current):
+            a.setflags(write=False)
+        if joint_cov is not None:
+            if not (joint_cov == joint_cov.T).all():
+                joint_cov = 0.5 * (joint_cov + joint_cov.T)
+            joint_cov = _readonly(joint_cov)
+        for name, v in (("positions", positions), ("azimuths", azimuths), ("source", source), ("current", current),
+                        ("step", float(step)), ("motion", motion), ("bearing_std", float(bearing_std)),
+                        ("model_sigma", float(model_sigma)), ("joint_cov", joint_cov)):
+            object.__setattr__(self, name, v)
+        return self
+
     @property
     def n_bearings(self) -> int:
         return int(self.azimuths.shape[0])
@@ -275,6 +295,17 @@ def _joint(state: PlannerState) -> dict[str, np.ndarray]:
     return cache
 
 
+def _joint_floats(state: PlannerState) -> list[float]:
+    """:func:`_joint`'s e (e00, e01, e11), d (d00, d01, d10, d11) and sigma (s00, s01, s11)
+    as floats: the same operations on the same entries, so the same values bit for bit."""
+    if state.joint_cov is None:
+        raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
+    p = state.joint_cov.tolist()
+    e = [[p[i][j] - p[i][2 + j] - p[2 + i][j] + p[2 + i][2 + j] for j in (0, 1)] for i in (0, 1)]
+    d = [[p[2 + i][2 + j] - p[2 + i][j] for j in (0, 1)] for i in (0, 1)]
+    return [e[0][0], e[0][1], e[1][1], d[0][0], d[0][1], d[1][0], d[1][1], p[2][2], p[2][3], p[3][3]]
+
+
 # ----------------------------------------------------------------------------------------------
 # Planning
 # ----------------------------------------------------------------------------------------------
@@ -293,9 +324,9 @@ def _guard_setup(state: PlannerState, criterion: Criterion, guard: TrapGuard):
     # the spread of bearing lines only grows with more bearings, so for the warm-up test
     # the last 256 suffice when they already pass (O(1) instead of an O(K log K) sort)
     m = state.azimuths
-    spread = angular_spread(m[-256:])
+    spread = angular_spread(m[-256:], checked=True)
     if m.shape[0] > 256 and spread < math.radians(guard.min_spread_deg):
-        spread = angular_spread(m)
+        spread = angular_spread(m, checked=True)
     info = {"enabled": guard.enabled, "requested": criterion.key, "sigma_max": sigma_max,
             "spread_deg": math.degrees(spread), "range": rng, "warmup": None}
     used = criterion
@@ -396,10 +427,7 @@ def _kernel_terms(state: PlannerState, family: str) -> np.ndarray:
         terms += [n[0, 0], n[0, 1], n[1, 1], b[0, 0], b[0, 1], b[1, 1], t[0, 0], t[0, 1], t[1, 0], t[1, 1],
                   sl[0, 0], sl[0, 1], sl[1, 1], state.bearing_std ** 2, state.model_sigma ** 2]
     else:
-        pj = _joint(state)
-        e, dm, sig = pj["e"], pj["d"], pj["sigma"]
-        terms += [e[0, 0], e[0, 1], e[1, 1], dm[0, 0], dm[0, 1], dm[1, 0], dm[1, 1], sig[0, 0], sig[0, 1],
-                  sig[1, 1], state.bearing_std ** 2]
+        terms += _joint_floats(state) + [state.bearing_std ** 2]
     cache = np.array(terms, dtype=float)
     state.__dict__[key] = cache                     # cache only; the state stays immutable
     return cache

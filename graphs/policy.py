@@ -209,6 +209,9 @@ class Knowledge:
     model_sigma: float = 0.0
     pending: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     reference_range: float | None = None
+    #: the arrays are the estimator's (finite float64, the shapes above; set by
+    #: knowledge_from_estimator): the planner's state skips its O(K) checks
+    from_estimator: bool = field(default=False, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -305,8 +308,9 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     weights = {"motion": know.motion, "bearing_std": know.bearing_std, "model_sigma": know.model_sigma}
     if rule.family == "paper":
         weights = PAPER_UNSCALED
-    state = PlannerState(positions, azimuths, source, know.current, know.step, weights["motion"],
-                         weights["bearing_std"], weights["model_sigma"], joint)
+    build = PlannerState.from_checked if know.from_estimator else PlannerState
+    state = build(positions, azimuths, source, know.current, know.step, weights["motion"],
+                  weights["bearing_std"], weights["model_sigma"], joint)
     res = plan_heading(state, crit, candidates=rule.candidates, refine=rule.refine,
                        guard=DEFAULT_GUARD if guarded else NO_GUARD, horizon=horizon,
                        expectation=rule.family == "expected")
@@ -346,10 +350,13 @@ def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, s
     if last is not None:
         own_pos, own_az = positions[last].copy(), float(azimuths[last])
         first_az = float(azimuths[first])
-    source = None if snapshot is None or snapshot.source is None else np.asarray(snapshot.source, dtype=float)
+    source = None if snapshot is None or snapshot.source is None else np.array(snapshot.source, dtype=float)
     joint = est.joint_covariance(vehicle) if rule.needs_joint and source is not None else None
-    return Knowledge(positions=positions, azimuths=azimuths, current=np.asarray(pose[:2], dtype=float),
-                     heading=float(pose[2]), source=source, joint_cov=joint, own_position=own_pos,
-                     own_azimuth=own_az, first_azimuth=first_az, step_index=len(est.tracks[vehicle].steps),
-                     step=float(step), motion=motion, bearing_std=float(bearing_std), model_sigma=float(model_sigma),
-                     pending=np.asarray(pending, dtype=float).reshape(-1, 2), reference_range=reference_range)
+    pending = np.array(pending, dtype=float).reshape(-1, 2)
+    if not np.isfinite(pending).all():
+        raise InputError("pending targets must be finite")
+    return Knowledge(positions=positions, azimuths=azimuths, current=pose[:2], heading=float(pose[2]), source=source,
+                     joint_cov=joint, own_position=own_pos, own_azimuth=own_az, first_azimuth=first_az,
+                     step_index=len(est.tracks[vehicle].steps), step=float(step), motion=motion,
+                     bearing_std=float(bearing_std), model_sigma=float(model_sigma), pending=pending,
+                     reference_range=reference_range, from_estimator=True)

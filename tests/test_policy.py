@@ -3,6 +3,7 @@ comparison choosing the same heading from the same knowledge."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -222,8 +223,12 @@ def _comparison_heading(events, config: ServiceConfig, vehicle: int, rule: str, 
     know = knowledge_from_estimator(est, snaps[-1] if snaps else None, vehicle, rule, step=sc.step,
                                     motion=sc.motion_noise, bearing_std=sc.bearing_std, model_sigma=sc.model_sigma,
                                     pending=pending)
-    return next_heading(know, parse_rule(rule, guard=config.guard, candidates=config.candidates,
-                                         refine=config.refine))
+    rule = parse_rule(rule, guard=config.guard, candidates=config.candidates, refine=config.refine)
+    decision = next_heading(know, rule)
+    # the estimator's arrays skip the planner state's O(K) checks; checked, the same decision
+    assert know.from_estimator
+    assert next_heading(dataclasses.replace(know, from_estimator=False), rule) == decision
+    return decision
 
 
 MODES: set = set()
