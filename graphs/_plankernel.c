@@ -164,7 +164,9 @@ done:
 
 /* leg(cos, sin, out, name, terms, points, weights, priors, horizon): graphs/planner.py's
  * leg_scores for one criterion, candidate by candidate and hypothesis by hypothesis, the
- * numpy recursion's operations in its order (so the same scores bit for bit).
+ * numpy recursion's operations in its order (so the same values bit for bit): out (J, n)
+ * gets each hypothesis' criterion (the caller weighs them as the numpy path does, whose
+ * (n, J) criteria are laid out hypothesis-major too).
  * terms (float64): var_r, var_t, step, var_m, floor; points (J, 2), weights (J,), priors
  * (J, 4, 4) float64, C order. */
 static PyObject *leg(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
@@ -188,19 +190,18 @@ static PyObject *leg(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     PyObject *result = NULL;
     if (got < 7) goto done;
     const Py_ssize_t n = v[0].len / 8, nj = v[5].len / 8;
-    if (v[1].len != v[0].len || v[2].len != v[0].len || v[3].len != 8 * 5 || v[4].len != 16 * nj
+    if (v[1].len != v[0].len || v[2].len != v[0].len * nj || v[3].len != 8 * 5 || v[4].len != 16 * nj
         || v[6].len != 16 * 8 * nj || nj < 1) {
         PyErr_SetString(PyExc_ValueError, "leg: inconsistent lengths");
         goto done;
     }
-    const double *ca = v[0].buf, *sa = v[1].buf, *t = v[3].buf, *pts = v[4].buf, *w = v[5].buf, *pri = v[6].buf;
+    const double *ca = v[0].buf, *sa = v[1].buf, *t = v[3].buf, *pts = v[4].buf, *pri = v[6].buf;
     double *out = v[2].buf;
     const double var_r = t[0], var_t = t[1], step = t[2], var_m = t[3], floor_ = t[4];
     for (Py_ssize_t i = 0; i < n; i++) {
         const double c = ca[i], s = sa[i];
         const double cc = c * c, ss = s * s, cs = c * s;
         const double q11 = var_r * cc + var_t * ss, q12 = (var_r - var_t) * cs, q22 = var_r * ss + var_t * cc;
-        double total = 0.0;
         for (Py_ssize_t j = 0; j < nj; j++) {
             double p[4][4];
             memcpy(p, pri + 16 * j, sizeof p);
@@ -233,10 +234,8 @@ static PyObject *leg(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
                 for (int a = 0; a < 4; a++)
                     for (int b = 0; b < 4; b++) p[a][b] -= ph[a] * ph[b];
             }
-            const double score = criterion(0, name, p[2][2], p[2][3], p[3][3]);
-            total = j == 0 ? score * w[0] : total + score * w[j];
+            out[j * n + i] = criterion(0, name, p[2][2], p[2][3], p[3][3]);
         }
-        out[i] = total;
     }
     result = Py_None;
     Py_INCREF(result);
@@ -249,7 +248,7 @@ static PyMethodDef methods[] = {
     {"choose", (PyCFunction)(void (*)(void))choose, METH_FASTCALL,
      "choose(cos, sin, out, family, name, maximise, terms, guard) -> (best allowed, best, allowed count)"},
     {"leg", (PyCFunction)(void (*)(void))leg, METH_FASTCALL,
-     "leg(cos, sin, out, name, terms, points, weights, priors, horizon): expected leg scores into out"},
+     "leg(cos, sin, out, name, terms, points, weights, priors, horizon): each hypothesis' leg criterion into out (J, n)"},
     {NULL, NULL, 0, NULL},
 };
 

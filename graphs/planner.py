@@ -620,8 +620,9 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
         cos_a, sin_a = np.cos(a), np.sin(a)
         out = {}
         for name in names:
-            out[name] = np.empty(a.size)
-            _kernel.leg(cos_a, sin_a, out[name], _NAME_CODES[name], terms, points, weights, priors, horizon)
+            crit = np.empty((weights.size, a.size))         # the numpy path's (n, J) layout, transposed
+            _kernel.leg(cos_a, sin_a, crit, _NAME_CODES[name], terms, points, weights, priors, horizon)
+            out[name] = crit.T @ weights
         return out
     cos_a, sin_a = np.cos(a)[:, None], np.sin(a)[:, None]
     q11, q12, q22 = state.motion.step_covariance_terms(cos_a, sin_a, state.step)    # (n, 1)
@@ -649,12 +650,7 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
         ph /= np.sqrt((ph[2] - ph[0]) * gx + (ph[3] - ph[1]) * gy + var_m + second)   # / sqrt(S)
         p -= ph[:, None] * ph[None, :]
     crit = covariance_criteria_2x2(p[2, 2], p[2, 3], p[3, 3], names)
-    out = {}
-    for name in names:                    # sum_j w_j crit_j, hypothesis by hypothesis in order
-        out[name] = crit[name][:, 0] * weights[0]
-        for j in range(1, weights.size):
-            out[name] = out[name] + crit[name][:, j] * weights[j]
-    return out
+    return {name: crit[name] @ weights for name in names}
 
 
 def scorer_for(base, horizon: int, lookahead):
