@@ -134,7 +134,8 @@ def angular_spread(azimuths, *, directed: bool = False, checked: bool = False) -
         return 0.0
     period = 2.0 * np.pi
     scale = 1.0 if directed else 2.0               # lines: double the angles
-    a = np.sort(np.mod(m * scale, period))
+    a = np.mod(m * scale, period)
+    a.sort()
     widest = max(float((a[1:] - a[:-1]).max()), float(a[0] + period - a[-1]))   # gaps, the wrap-around last
     return float((period - widest) / scale)
 
