@@ -126,7 +126,7 @@ class PlannerState:
 
     @classmethod
     def from_checked(cls, positions, azimuths, source, current, step: float, motion: MotionNoise,
-                     bearing_std: float, model_sigma: float, joint_cov) -> "PlannerState":
+                     bearing_std: float, model_sigma: float, joint_cov) -> PlannerState:
         """A state from arrays already known to be finite float64 of the right shapes (the
         estimator's, as :func:`robustloc.graphs.policy.knowledge_from_estimator` reads them):
         no O(K) checks or copies (the arrays are made read-only in place); the joint is

@@ -252,7 +252,8 @@ def predicted_update(joint: np.ndarray, source: np.ndarray, at, sigma: float) ->
     (y11, y12), (_, y22) = ((g.T @ g) / sigma**2).tolist()
     (p11, p12), (_, p22) = joint[2:, 2:].tolist()
     # (I + Y P_ss)^-1 Y on floats (2x2, closed form)
-    a11, a12, a21, a22 = 1.0 + y11 * p11 + y12 * p12, y11 * p12 + y12 * p22, y12 * p11 + y22 * p12, 1.0 + y12 * p12 + y22 * p22
+    a11, a12 = 1.0 + y11 * p11 + y12 * p12, y11 * p12 + y12 * p22
+    a21, a22 = y12 * p11 + y22 * p12, 1.0 + y12 * p12 + y22 * p22
     det = a11 * a22 - a12 * a21
     gain = np.array([[a22 * y11 - a12 * y12, a22 * y12 - a12 * y22],
                      [a11 * y12 - a21 * y11, a11 * y22 - a21 * y12]]) / det
