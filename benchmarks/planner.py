@@ -14,7 +14,8 @@ against the reference (rebuild per candidate).
    (``joint_query_us``) and, the estimator's answer held for the step,
    ``service_plan_us_given_joint``.
    The same decision with 9 other vehicles moving (their pending targets predicted as
-   measured): ``plan_us_10_vehicles / plan_us_1_vehicle``. expected-d in the service at
+   measured): ``plan_us_10_vehicles / plan_us_1_vehicle``, and against one other moving
+   (``plan_us_10_vehicles / plan_us_2_vehicles``: the growth per vehicle). expected-d in the service at
    360 candidates: ``expected_plan_ms``. ``same_as_reference``: the service's decision
    equals the tests' reference path (tests/planner_reference.py) on that state.
 2. **Fast vs reference scoring** on a 120-step paper-2016 state (true path driven by the
@@ -182,15 +183,15 @@ def service_decision(steps: int, rounds: int) -> dict:
         rng = np.random.default_rng(3)
         targets = [tuple(know.current + rng.uniform(-0.5, 0.5, 2)) for _ in others]
 
-        def moving(on: bool) -> None:
-            for o, t in zip(others, targets):
-                o.target, o.phase = (t, Phase.MOVING) if on else (None, Phase.IDLE)
+        def moving(count: int) -> None:
+            for i, (o, t) in enumerate(zip(others, targets)):
+                o.target, o.phase = (t, Phase.MOVING) if i < count else (None, Phase.IDLE)
 
         expected = dataclasses.replace(core.config, criterion="expected-d")
         joint_query = est.joint_covariance
         held = joint_query(1)
-        times: dict[str, list[float]] = {k: [] for k in ("service", "floor", "joint", "given_joint", "one", "ten",
-                                                          "expected")}
+        times: dict[str, list[float]] = {k: [] for k in ("service", "floor", "joint", "given_joint", "one", "two",
+                                                          "ten", "expected")}
         for i in range(rounds):
             times["service"].append(_timed(lambda: core.plan(vs)))
             times["floor"].append(_timed(floor))
@@ -199,9 +200,11 @@ def service_decision(steps: int, rounds: int) -> dict:
             try:
                 times["given_joint"].append(_timed(lambda: core.plan(vs)))
                 times["one"].append(_timed(lambda: core.plan(vs)))
-                moving(True)
+                moving(1)
+                times["two"].append(_timed(lambda: core.plan(vs)))
+                moving(OTHERS)
                 times["ten"].append(_timed(lambda: core.plan(vs)))
-                moving(False)
+                moving(0)
             finally:
                 del est.joint_covariance
             if i % 20 == 0:
@@ -220,8 +223,10 @@ def service_decision(steps: int, rounds: int) -> dict:
             "floor_ratio": round(p50["service"] / p50["floor"], 2), "joint_query_us": round(p50["joint"], 1),
             "service_plan_us_given_joint": round(p50["given_joint"], 1),
             "floor_ratio_given_joint": round(p50["given_joint"] / p50["floor"], 2),
-            "plan_us_1_vehicle": round(p50["one"], 1), "plan_us_10_vehicles": round(p50["ten"], 1),
+            "plan_us_1_vehicle": round(p50["one"], 1), "plan_us_2_vehicles": round(p50["two"], 1),
+            "plan_us_10_vehicles": round(p50["ten"], 1),
             "plan_us_10_vehicles / plan_us_1_vehicle": round(p50["ten"] / p50["one"], 3),
+            "plan_us_10_vehicles / plan_us_2_vehicles": round(p50["ten"] / p50["two"], 3),
             "expected_plan_ms": round(p50["expected"] / 1e3, 2), "same_as_reference": bool(same),
             "bearings": len(est.bearings), "heading": heading,
             "grid_heading_of_floor": float(grid_best)}
@@ -236,8 +241,9 @@ def main() -> int:
     print(f"the service's decision, K = {service['bearings']} bearings, posterior-d, guard, 360 candidates + "
           f"refinement (p50 of {args.rounds} interleaved rounds):")
     for key in ("service_plan_us", "floor_us", "floor_ratio", "joint_query_us", "service_plan_us_given_joint",
-                "floor_ratio_given_joint", "plan_us_1_vehicle", "plan_us_10_vehicles",
-                "plan_us_10_vehicles / plan_us_1_vehicle", "expected_plan_ms", "same_as_reference"):
+                "floor_ratio_given_joint", "plan_us_1_vehicle", "plan_us_2_vehicles", "plan_us_10_vehicles",
+                "plan_us_10_vehicles / plan_us_1_vehicle", "plan_us_10_vehicles / plan_us_2_vehicles",
+                "expected_plan_ms", "same_as_reference"):
         print(f"  {key:42s}{service[key]}")
     scn = load_scenario("paper-2016")
     state = simulate_state(scn, steps=120, seed=0)

@@ -300,7 +300,7 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
         crit, guarded, horizon, mode = parse_criterion(FALLBACK), False, 1, "fallback-identification"
     source = np.asarray(know.source, dtype=float)
     positions, azimuths = know.positions, know.azimuths
-    pending = np.asarray(know.pending, dtype=float).reshape(-1, 2)
+    pending = know.pending if know.from_estimator else np.asarray(know.pending, dtype=float).reshape(-1, 2)
     if len(pending):
         positions = np.concatenate([positions, pending])
         azimuths = np.concatenate([azimuths, azimuth(source, pending).reshape(-1)])
