@@ -67,7 +67,7 @@ def _finite_array(value, name: str, shape_tail: tuple[int, ...] | None = None, n
         raise InputError(f"{name} must have {ndim} dimension(s), got shape {a.shape}")
     if shape_tail is not None and a.shape[a.ndim - len(shape_tail):] != shape_tail:
         raise InputError(f"{name} must have trailing shape {shape_tail}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise InputError(f"{name} must be finite")
     return a
 
@@ -119,23 +119,25 @@ def pseudo_linear_estimate(positions, azimuths, weights=None) -> np.ndarray:
     return np.linalg.solve(normal, rhs)
 
 
-def angular_spread(azimuths, *, directed: bool = False) -> float:
+def angular_spread(azimuths, *, directed: bool = False, checked: bool = False) -> float:
     """Angular spread of a set of bearings, rad.
 
     The width of the smallest arc containing every bearing. With ``directed=False`` (default)
     bearings are taken as *lines* (m and m + pi are the same line, which is what matters for
     triangulating the source), so the spread lies in [0, pi); two bearings 90 deg apart give
     pi/2, 170 deg apart give 10 deg. With ``directed=True`` the azimuths themselves are used,
-    spread in [0, 2 pi). Fewer than two bearings give 0.
+    spread in [0, 2 pi). Fewer than two bearings give 0. ``checked``: ``azimuths`` is
+    already a finite float array (no check).
     """
-    m = _finite_array(azimuths, "azimuths").reshape(-1)
+    m = azimuths.reshape(-1) if checked else _finite_array(azimuths, "azimuths").reshape(-1)
     if m.size < 2:
         return 0.0
     period = 2.0 * np.pi
     scale = 1.0 if directed else 2.0               # lines: double the angles
-    a = np.sort(np.mod(m * scale, period))
-    gaps = np.diff(np.concatenate([a, a[:1] + period]))
-    return float((period - gaps.max()) / scale)
+    a = np.mod(m * scale, period)
+    a.sort()
+    widest = max(float((a[1:] - a[:-1]).max()), float(a[0] + period - a[-1]))   # gaps, the wrap-around last
+    return float((period - widest) / scale)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -50,13 +50,32 @@ from robustloc.graphs.criteria import (
     step_covariances,
     uncertainty_parts,
 )
-from robustloc.graphs.guard import TrapGuard
+from robustloc.graphs.guard import DEFAULT_GUARD, TrapGuard
 from robustloc.graphs.models import MotionNoise, azimuth_gradient, identification_row, wrap_angle
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)
+    return a
+
+
+def _checked(value, name: str, shape: tuple, copy: bool = True) -> np.ndarray:
+    """``value`` as a finite float array of ``shape`` (a leading None: any length, the K
+    bearings), read-only (a copy unless ``copy`` is False), or InputError."""
+    try:
+        a = np.array(value, dtype=float, copy=copy or None)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"PlannerState.{name} must be numeric") from exc
+    if shape[0] is None and a.ndim:
+        shape = (a.shape[0],) + shape[1:]
+    if a.shape != shape:
+        expected = tuple("K" if want is None else want for want in shape)
+        raise InputError(f"PlannerState.{name} has shape {a.shape}, expected {expected}")
+    if not np.isfinite(a).all():
+        raise InputError(f"PlannerState.{name} must be finite")
+    if copy:
+        a.setflags(write=False)
     return a
 
 
@@ -83,37 +102,47 @@ class PlannerState:
     joint_cov: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        def arr(name, shape_tail, ndim):
-            try:
-                a = np.asarray(getattr(self, name), dtype=float)
-            except (TypeError, ValueError) as exc:
-                raise InputError(f"PlannerState.{name} must be numeric") from exc
-            if a.ndim != ndim or a.shape[a.ndim - len(shape_tail):] != shape_tail:
-                raise InputError(f"PlannerState.{name} has shape {a.shape}, expected {('K',) * (ndim - len(shape_tail)) + shape_tail}")
-            if not np.all(np.isfinite(a)):
-                raise InputError(f"PlannerState.{name} must be finite")
-            object.__setattr__(self, name, _readonly(a))
-
-        arr("positions", (2,), 2)
-        arr("azimuths", (), 1)
-        arr("source", (2,), 1)
-        arr("current", (2,), 1)
+        for name, shape in (("positions", (None, 2)), ("azimuths", (None,)), ("source", (2,)), ("current", (2,))):
+            object.__setattr__(self, name, _checked(getattr(self, name), name, shape))
         if self.positions.shape[0] != self.azimuths.shape[0] or self.positions.shape[0] < 1:
             raise InputError("PlannerState: positions and azimuths must have the same length K >= 1")
         if not isinstance(self.motion, MotionNoise):
             raise InputError("PlannerState.motion must be a MotionNoise")
-        for name, positive in (("step", True), ("bearing_std", True), ("model_sigma", False)):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 or (positive and v == 0):
+        for name, v, positive in (("step", self.step, True), ("bearing_std", self.bearing_std, True),
+                                  ("model_sigma", self.model_sigma, False)):
+            if type(v) is not float and (not isinstance(v, (int, float)) or isinstance(v, bool)) \
+                    or not math.isfinite(v) or v < 0 or (positive and v == 0):
                 raise InputError(f"PlannerState.{name} must be a finite {'positive' if positive else 'non-negative'} number, got {v!r}")
-            object.__setattr__(self, name, float(v))
+            if type(v) is not float:
+                object.__setattr__(self, name, float(v))
         if self.joint_cov is not None:
-            arr("joint_cov", (4, 4), 2)
-            p = self.joint_cov
-            ap = np.abs(p)   # np.allclose(p, p.T, rtol=1e-9, atol=...) without its overhead
-            if not np.all(np.abs(p - p.T) <= 1e-15 * max(1.0, float(ap.max())) + 1e-9 * ap.T):
-                raise InputError("PlannerState.joint_cov must be symmetric")
-            object.__setattr__(self, "joint_cov", _readonly(0.5 * (p + p.T)))
+            p = _checked(self.joint_cov, "joint_cov", (4, 4), copy=False)
+            if not (p == p.T).all():
+                ap = np.abs(p)   # np.allclose(p, p.T, rtol=1e-9, atol=...) without its overhead
+                if not (np.abs(p - p.T) <= 1e-15 * max(1.0, float(ap.max())) + 1e-9 * ap.T).all():
+                    raise InputError("PlannerState.joint_cov must be symmetric")
+                p = 0.5 * (p + p.T)                     # (exactly symmetric p: the same, bit for bit)
+            object.__setattr__(self, "joint_cov", _readonly(p))
+
+    @classmethod
+    def from_checked(cls, positions, azimuths, source, current, step: float, motion: MotionNoise,
+                     bearing_std: float, model_sigma: float, joint_cov) -> PlannerState:
+        """A state from arrays already known to be finite float64 of the right shapes (the
+        estimator's, as :func:`robustloc.graphs.policy.knowledge_from_estimator` reads them):
+        no O(K) checks or copies (the arrays are made read-only in place); the joint is
+        symmetrised as the checked constructor does."""
+        self = object.__new__(cls)
+        for a in (positions, azimuths, source, current):
+            a.setflags(write=False)
+        if joint_cov is not None:
+            if not (joint_cov == joint_cov.T).all():
+                joint_cov = 0.5 * (joint_cov + joint_cov.T)
+            joint_cov = _readonly(joint_cov)
+        for name, v in (("positions", positions), ("azimuths", azimuths), ("source", source), ("current", current),
+                        ("step", float(step)), ("motion", motion), ("bearing_std", float(bearing_std)),
+                        ("model_sigma", float(model_sigma)), ("joint_cov", joint_cov)):
+            object.__setattr__(self, name, v)
+        return self
 
     @property
     def n_bearings(self) -> int:
@@ -170,11 +199,20 @@ class PlanResult:
     guard_info: dict
 
 
+_HEADINGS: dict[int, np.ndarray] = {}
+
+
 def candidate_headings(n: int) -> np.ndarray:
-    """n headings uniformly spaced in (-pi, pi], rad."""
-    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 3:
-        raise InputError(f"candidates must be an integer >= 3, got {n!r}")
-    return -np.pi + 2.0 * np.pi * np.arange(1, n + 1) / n
+    """n headings uniformly spaced in (-pi, pi], rad (read-only, cached per n)."""
+    h = _HEADINGS.get(n) if type(n) is int else None
+    if h is None:
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 3:
+            raise InputError(f"candidates must be an integer >= 3, got {n!r}")
+        h = -np.pi + 2.0 * np.pi * np.arange(1, n + 1) / n
+        h.setflags(write=False)
+        if type(n) is int and len(_HEADINGS) < 64:
+            _HEADINGS[n] = h
+    return h
 
 
 # ----------------------------------------------------------------------------------------------
@@ -257,6 +295,17 @@ def _joint(state: PlannerState) -> dict[str, np.ndarray]:
     return cache
 
 
+def _joint_floats(state: PlannerState) -> list[float]:
+    """:func:`_joint`'s e (e00, e01, e11), d (d00, d01, d10, d11) and sigma (s00, s01, s11)
+    as floats: the same operations on the same entries, so the same values bit for bit."""
+    if state.joint_cov is None:
+        raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
+    p = state.joint_cov.tolist()
+    e = [[p[i][j] - p[i][2 + j] - p[2 + i][j] + p[2 + i][2 + j] for j in (0, 1)] for i in (0, 1)]
+    d = [[p[2 + i][2 + j] - p[2 + i][j] for j in (0, 1)] for i in (0, 1)]
+    return [e[0][0], e[0][1], e[1][1], d[0][0], d[0][1], d[1][0], d[1][1], p[2][2], p[2][3], p[3][3]]
+
+
 # ----------------------------------------------------------------------------------------------
 # Planning
 # ----------------------------------------------------------------------------------------------
@@ -265,14 +314,19 @@ def _guard_setup(state: PlannerState, criterion: Criterion, guard: TrapGuard):
     """(criterion actually used, sigma_max, info dict)."""
     d = state.source - state.current
     rng = float(math.hypot(d[0], d[1]))
-    cov = state.source_covariance
-    sigma_max = float(math.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0))) if np.all(np.isfinite(cov)) else math.inf
+    cov = state.joint_cov[2:, 2:] if state.joint_cov is not None else state.uncertainty_covariance
+    a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+    if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
+        half = 0.5 * (a - c)                          # criteria.eig2x2's largest eigenvalue, on floats
+        sigma_max = math.sqrt(max(0.5 * (a + c) + math.sqrt(half * half + b * b), 0.0))
+    else:
+        sigma_max = math.inf
     # the spread of bearing lines only grows with more bearings, so for the warm-up test
     # the last 256 suffice when they already pass (O(1) instead of an O(K log K) sort)
     m = state.azimuths
-    spread = angular_spread(m[-256:])
+    spread = angular_spread(m[-256:], checked=True)
     if m.shape[0] > 256 and spread < math.radians(guard.min_spread_deg):
-        spread = angular_spread(m)
+        spread = angular_spread(m, checked=True)
     info = {"enabled": guard.enabled, "requested": criterion.key, "sigma_max": sigma_max,
             "spread_deg": math.degrees(spread), "range": rng, "warmup": None}
     used = criterion
@@ -298,7 +352,28 @@ def _refine_offsets(width: float) -> np.ndarray:
     return off
 
 
+_REFINE_GRIDS: dict[int, tuple[np.ndarray, ...]] = {}
+
+
+def _refine_grids(n: int) -> tuple[np.ndarray, ...]:
+    """The offsets of the REFINE_ROUNDS refinement grids around the best of ``n``
+    candidates: +-2 pi / n in 20 steps, then each round 10 times finer (cached per n)."""
+    grids = _REFINE_GRIDS.get(n)
+    if grids is None:
+        width, out = 2.0 * np.pi / n, []
+        for _ in range(REFINE_ROUNDS):
+            out.append(_refine_offsets(width))
+            out[-1].setflags(write=False)
+            width /= 10.0
+        grids = tuple(out)
+        if len(_REFINE_GRIDS) < 64:
+            _REFINE_GRIDS[n] = grids
+    return grids
+
+
 def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
+    if scorer is candidate_scores and _kernel is not None:
+        return _choose_compiled(state, criterion, headings, guard, sigma_max, refine)
     names = (criterion.name,)
     scores = scorer(state, criterion.family, headings, names)[criterion.name]
     allowed = guard.feasible(headings, state.current, state.source, state.step, sigma_max)
@@ -307,18 +382,92 @@ def _choose(state, criterion, headings, guard, sigma_max, scorer, refine):
     best = criterion.best_index(scores if fallback else masked)
     heading, score = float(headings[best]), float(scores[best])
     if refine and not fallback:
-        width = 2.0 * np.pi / headings.size
-        for _ in range(REFINE_ROUNDS):
-            fine = heading + _refine_offsets(width)
+        for offsets in _refine_grids(headings.size):
+            fine = heading + offsets
             fs = scorer(state, criterion.family, fine, names)[criterion.name]
             ok = guard.feasible(fine, state.current, state.source, state.step, sigma_max) & np.isfinite(fs)
             if ok.any():
                 j = criterion.best_index(np.where(ok, fs, np.nan))
                 if criterion.better(float(fs[j]), score):
                     heading, score = float(fine[j]), float(fs[j])
-            width /= 10.0
     heading = wrap_angle(heading)
     return heading, score, scores, int(np.count_nonzero(allowed)), fallback
+
+
+# ----------------------------------------------------------------------------------------------
+# The compiled one-step path: _choose for candidate_scores in one C pass per grid
+# ----------------------------------------------------------------------------------------------
+
+try:   # built by pip from graphs/_plankernel.c; without it the numpy path above plans alike
+    from robustloc.graphs import _plankernel as _kernel
+except ImportError:  # pragma: no cover - a source tree not installed with pip
+    _kernel = None
+
+_FAMILY_CODES = {family: i for i, family in enumerate(FAMILIES)}
+_NAME_CODES = {name: i for i, name in enumerate(NAMES)}
+
+
+def _kernel_terms(state: PlannerState, family: str) -> np.ndarray:
+    """The per-state constants of :func:`candidate_scores` for ``family``, in the kernel's
+    order (graphs/_plankernel.c); cached on the state."""
+    key = "_kernel_terms_" + family
+    cache = state.__dict__.get(key)
+    if cache is not None:
+        return cache
+    var_r = (state.step * state.motion.step_rel_std) ** 2
+    var_t = (state.step * state.motion.heading_std) ** 2
+    terms = [float(state.source[0]), float(state.source[1]), float(state.current[0]), float(state.current[1]),
+             state.step, var_r, var_t]
+    if family == "identification":
+        n = state.normal
+        terms += [n[0, 0], n[0, 1], n[1, 1]]
+    elif family == "uncertainty":
+        parts = state.uncertainty
+        n, b, t, sl = parts.normal, parts.b, parts.t, parts.s_last
+        terms += [n[0, 0], n[0, 1], n[1, 1], b[0, 0], b[0, 1], b[1, 1], t[0, 0], t[0, 1], t[1, 0], t[1, 1],
+                  sl[0, 0], sl[0, 1], sl[1, 1], state.bearing_std ** 2, state.model_sigma ** 2]
+    else:
+        terms += _joint_floats(state) + [state.bearing_std ** 2]
+    cache = np.array(terms, dtype=float)
+    state.__dict__[key] = cache                     # cache only; the state stays immutable
+    return cache
+
+
+_GRID_TRIG: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _grid_trig(headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of ``headings``; of a :func:`candidate_headings` grid, computed once."""
+    if headings is not _HEADINGS.get(headings.size):
+        return np.cos(headings), np.sin(headings)
+    trig = _GRID_TRIG.get(headings.size)
+    if trig is None:
+        trig = _GRID_TRIG[headings.size] = (np.cos(headings), np.sin(headings))
+    return trig
+
+
+def _choose_compiled(state, criterion, headings, guard, sigma_max, refine):
+    """:func:`_choose` with :func:`candidate_scores` as scorer, each grid scored, guarded
+    and searched in one kernel call: the same heading, score and scores bit for bit."""
+    family, name, maximise = _FAMILY_CODES[criterion.family], _NAME_CODES[criterion.name], criterion.maximise
+    terms = _kernel_terms(state, criterion.family)
+    gterms = np.array(guard.terms(state.current, state.source, state.step, sigma_max), dtype=float)
+    cos_a, sin_a = _grid_trig(headings)
+    scores = np.empty(headings.size)
+    best_ok, best_any, n_allowed = _kernel.choose(cos_a, sin_a, scores, family, name, maximise, terms, gterms)
+    fallback = best_ok < 0
+    best = best_any if fallback else best_ok
+    if best < 0:
+        criterion.best_index(scores)                 # raises: no finite score
+    heading, score = float(headings[best]), float(scores[best])
+    if refine and not fallback:
+        fs = np.empty(_REFINE_STEPS.size)
+        for offsets in _refine_grids(headings.size):
+            fine = heading + offsets
+            j, _, _ = _kernel.choose(np.cos(fine), np.sin(fine), fs, family, name, maximise, terms, gterms)
+            if j >= 0 and criterion.better(fs[j], score):
+                heading, score = float(fine[j]), float(fs[j])
+    return wrap_angle(heading), score, scores, n_allowed, fallback
 
 
 def lookahead_scores(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
@@ -463,13 +612,23 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
     """
     names = check_criterion_names(names)
     a = np.asarray(headings, dtype=float).reshape(-1)
-    points, weights, priors = (np.asarray(x, dtype=float) for x in (points, weights, priors))
+    points, weights, priors = (np.ascontiguousarray(x, dtype=float) for x in (points, weights, priors))
+    floor = 1e-24 * max(float(np.sum((state.source - state.current) ** 2)), state.step ** 2)
+    if _kernel is not None:      # the same recursion compiled (graphs/_plankernel.c), bit for bit
+        terms = np.array([(state.step * state.motion.step_rel_std) ** 2, (state.step * state.motion.heading_std) ** 2,
+                          state.step, state.bearing_std ** 2, floor])
+        cos_a, sin_a = np.cos(a), np.sin(a)
+        out = {}
+        for name in names:
+            crit = np.empty((weights.size, a.size))         # the numpy path's (n, J) layout, transposed
+            _kernel.leg(cos_a, sin_a, crit, _NAME_CODES[name], terms, points, weights, priors, horizon)
+            out[name] = crit.T @ weights
+        return out
     cos_a, sin_a = np.cos(a)[:, None], np.sin(a)[:, None]
     q11, q12, q22 = state.motion.step_covariance_terms(cos_a, sin_a, state.step)    # (n, 1)
     # P entry-major, (4, 4, n, J): every entry one contiguous array over candidates x hypotheses
     p = np.array(np.broadcast_to(priors.transpose(1, 2, 0)[:, :, None, :], (4, 4, a.size, points.shape[0])))
     var_m = state.bearing_std ** 2
-    floor = 1e-24 * max(float(np.sum((state.source - state.current) ** 2)), state.step ** 2)
     px, py = points[None, :, 0], points[None, :, 1]
     for k in range(1, horizon + 1):
         p[0, 0] += q11
@@ -533,7 +692,7 @@ def plan_with_scorer(state, criterion, candidates, refine, guard, scorer, horizo
     crit = parse_criterion(criterion)
     if crit.family == "posterior" and state.joint_cov is None:
         raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
-    guard = TrapGuard() if guard is None else guard
+    guard = DEFAULT_GUARD if guard is None else guard
     if not isinstance(guard, TrapGuard):
         raise InputError("guard must be a TrapGuard")
     if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= 1000:

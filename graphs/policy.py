@@ -46,12 +46,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
 from robustloc.errors import InputError
 from robustloc.graphs.criteria import NAMES, parse_criterion
-from robustloc.graphs.guard import TrapGuard
+from robustloc.graphs.guard import DEFAULT_GUARD, NO_GUARD
 from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, wrap_angle
 from robustloc.graphs.planner import EXPECTATION_HYPOTHESES, PlannerState, plan_heading
 
@@ -106,23 +107,23 @@ class Rule:
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 3:
             raise InputError(f"Rule.candidates must be an integer >= 3, got {self.candidates!r}")
 
-    @property
+    @cached_property
     def family(self) -> str:
         """"identification" / "uncertainty" / "posterior" / "lookahead" / "expected" / "paper" / "baseline"."""
         return "baseline" if self.name in BASELINES else self.name.partition("-")[0]
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         """Bearings scored ahead: LOOKAHEAD_HORIZON for the lookahead and expected families, else 1."""
         return LOOKAHEAD_HORIZON if self.family in AHEAD_FAMILIES else 1
 
-    @property
+    @cached_property
     def scored_bearings(self) -> int:
         """Predicted bearings scored per candidate heading: the horizon, times the
         EXPECTATION_HYPOTHESES of the expected family (the planner's work per candidate)."""
         return self.horizon * (EXPECTATION_HYPOTHESES if self.family == "expected" else 1)
 
-    @property
+    @cached_property
     def criterion(self):
         """The planner criterion (graphs.criteria.Criterion), None for a baseline."""
         if self.family == "baseline":
@@ -132,7 +133,7 @@ class Rule:
         fam, _, crit = self.name.partition("-")
         return parse_criterion(("posterior" if fam in AHEAD_FAMILIES else fam) + "-" + crit)
 
-    @property
+    @cached_property
     def needs_joint(self) -> bool:
         """True when the rule reads the (u_K, s) joint covariance (posterior, lookahead, expected)."""
         return self.family in ("posterior",) + AHEAD_FAMILIES
@@ -160,11 +161,22 @@ def canonical_rule_name(name) -> str:
                      f"or a baseline ({', '.join(BASELINES)})")
 
 
+_RULES: dict[tuple, Rule] = {}
+
+
 def parse_rule(name, *, guard: bool = True, candidates: int = 360, refine: bool = True) -> Rule:
-    """``"lookahead-d"`` -> Rule; a Rule passes through unchanged."""
+    """``"lookahead-d"`` -> Rule; a Rule passes through unchanged. (Rules are frozen: the
+    same arguments give one shared Rule.)"""
     if isinstance(name, Rule):
         return name
-    return Rule(name, guard=guard, candidates=candidates, refine=refine)
+    key = (name, guard, candidates, refine)
+    plain = type(name) is str and type(guard) is bool and type(candidates) is int and type(refine) is bool
+    rule = _RULES.get(key) if plain else None
+    if rule is None:
+        rule = Rule(name, guard=guard, candidates=candidates, refine=refine)
+        if plain and len(_RULES) < 256:
+            _RULES[key] = rule
+    return rule
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,6 +209,9 @@ class Knowledge:
     model_sigma: float = 0.0
     pending: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     reference_range: float | None = None
+    #: the arrays are the estimator's (finite float64, the shapes above; set by
+    #: knowledge_from_estimator): the planner's state skips its O(K) checks
+    from_estimator: bool = field(default=False, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -216,22 +231,34 @@ def usable_estimate(know: Knowledge) -> bool:
     """An estimate exists, is finite, lies ahead of the vehicle's latest bearing (not
     behind it) and off the vehicle's current position."""
     s = know.source
-    if s is None or know.own_azimuth is None or not np.all(np.isfinite(s)) or know.positions.shape[0] < 2:
+    if s is None or know.own_azimuth is None or know.positions.shape[0] < 2:
         return False
-    d = s - know.own_position
+    sx, sy = float(s[0]), float(s[1])
+    if not (math.isfinite(sx) and math.isfinite(sy)):
+        return False
     m = float(know.own_azimuth)
-    return float(d[0] * math.cos(m) + d[1] * math.sin(m)) > 0.0 and float(np.hypot(*(s - know.current))) > 0.0
+    ahead = (sx - float(know.own_position[0])) * math.cos(m) + (sy - float(know.own_position[1])) * math.sin(m)
+    return ahead > 0.0 and math.hypot(sx - float(know.current[0]), sy - float(know.current[1])) > 0.0
 
 
-def predicted_update(joint: np.ndarray, source: np.ndarray, at: np.ndarray, sigma: float) -> np.ndarray:
-    """(u_K, s) covariance after another vehicle's predicted bearing of the source from ``at``
-    (its own position uncertainty is not in ``joint``; first-order Kalman update on s)."""
-    g = azimuth_gradient(source, at)
-    h = np.zeros(4)
-    h[2:] = g
-    s = float(h @ joint @ h) + sigma**2
-    k = joint @ h / s
-    out = joint - np.outer(k, h @ joint)
+def predicted_update(joint: np.ndarray, source: np.ndarray, at, sigma: float) -> np.ndarray:
+    """(u_K, s) covariance after other vehicles' predicted bearings of the source from ``at``
+    ((2,) or (P, 2); their own position uncertainty is not in ``joint``): the first-order
+    Kalman update of all P at once, O(1) in P beyond one gradient each. With
+    ``Y = sum_i g_i g_i^T / sigma^2`` (what the bearings tell about s) and C = P[:, s],
+    ``P+ = P - C (I + Y P_ss)^-1 Y C^T`` (the push-through form of
+    ``P - P H^T (H P H^T + sigma^2 I)^-1 H P`` with H = [0, G])."""
+    g = azimuth_gradient(source, np.asarray(at, dtype=float).reshape(-1, 2))   # (P, 2)
+    (y11, y12), (_, y22) = ((g.T @ g) / sigma**2).tolist()
+    (p11, p12), (_, p22) = joint[2:, 2:].tolist()
+    # (I + Y P_ss)^-1 Y on floats (2x2, closed form)
+    a11, a12 = 1.0 + y11 * p11 + y12 * p12, y11 * p12 + y12 * p22
+    a21, a22 = y12 * p11 + y22 * p12, 1.0 + y12 * p12 + y22 * p22
+    det = a11 * a22 - a12 * a21
+    gain = np.array([[a22 * y11 - a12 * y12, a22 * y12 - a12 * y22],
+                     [a11 * y12 - a21 * y11, a11 * y22 - a21 * y12]]) / det
+    c = joint[:, 2:]
+    out = joint - c @ gain @ c.T
     return 0.5 * (out + out.T)
 
 
@@ -273,24 +300,39 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
         crit, guarded, horizon, mode = parse_criterion(FALLBACK), False, 1, "fallback-identification"
     source = np.asarray(know.source, dtype=float)
     positions, azimuths = know.positions, know.azimuths
-    pending = np.asarray(know.pending, dtype=float).reshape(-1, 2)
+    pending = know.pending if know.from_estimator else np.asarray(know.pending, dtype=float).reshape(-1, 2)
     if len(pending):
-        positions = np.vstack([positions, pending])
-        azimuths = np.append(azimuths, azimuth(source, pending))
+        positions = np.concatenate([positions, pending])
+        azimuths = np.concatenate([azimuths, azimuth(source, pending).reshape(-1)])
         if joint is not None:
-            for tgt in pending:
-                joint = predicted_update(joint, source, tgt, know.bearing_std)
+            joint = predicted_update(joint, source, pending, know.bearing_std)
     weights = {"motion": know.motion, "bearing_std": know.bearing_std, "model_sigma": know.model_sigma}
     if rule.family == "paper":
         weights = PAPER_UNSCALED
-    state = PlannerState(positions, azimuths, source, know.current, know.step, weights["motion"],
-                         weights["bearing_std"], weights["model_sigma"], joint)
+    build = PlannerState.from_checked if know.from_estimator else PlannerState
+    state = build(positions, azimuths, source, know.current, know.step, weights["motion"],
+                  weights["bearing_std"], weights["model_sigma"], joint)
     res = plan_heading(state, crit, candidates=rule.candidates, refine=rule.refine,
-                       guard=TrapGuard() if guarded else TrapGuard.off(), horizon=horizon,
+                       guard=DEFAULT_GUARD if guarded else NO_GUARD, horizon=horizon,
                        expectation=rule.family == "expected")
     if mode == "plan" and res.criterion.key != crit.key:
         mode = "warmup"
     return Decision(float(res.heading), float(res.score), res.criterion.key, mode)
+
+
+def _own_bearings(vehicles: np.ndarray, vehicle: int, window: int = 64) -> tuple[int | None, int | None]:
+    """Indices of ``vehicle``'s first and latest bearing in the log's vehicle column, or
+    (None, None): looked for in the first and the last ``window`` rows before the whole
+    column (so O(1) while the vehicles take turns)."""
+    head = (vehicles[:window] == vehicle).nonzero()[0]
+    if head.size == 0:
+        mine = (vehicles == vehicle).nonzero()[0]
+        return (None, None) if mine.size == 0 else (int(mine[0]), int(mine[-1]))
+    start = max(vehicles.shape[0] - window, 0)
+    tail = (vehicles[start:] == vehicle).nonzero()[0]
+    if tail.size:
+        return int(head[0]), start + int(tail[-1])
+    return int(head[0]), int((vehicles == vehicle).nonzero()[0][-1])
 
 
 def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, step: float, motion: MotionNoise,
@@ -304,16 +346,18 @@ def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, s
     rule = parse_rule(rule)
     positions, azimuths = est.bearing_arrays()
     pose = est.pose(vehicle)
-    rows = est.bearings.array
-    mine = np.flatnonzero(rows[:, 0] == vehicle)
+    first, last = _own_bearings(est.bearings.array[:, 0], vehicle)
     own_pos = own_az = first_az = None
-    if mine.size:
-        own_pos, own_az = positions[int(mine[-1])].copy(), float(azimuths[int(mine[-1])])
-        first_az = float(azimuths[int(mine[0])])
-    source = None if snapshot is None or snapshot.source is None else np.asarray(snapshot.source, dtype=float)
+    if last is not None:
+        own_pos, own_az = positions[last].copy(), float(azimuths[last])
+        first_az = float(azimuths[first])
+    source = None if snapshot is None or snapshot.source is None else np.array(snapshot.source, dtype=float)
     joint = est.joint_covariance(vehicle) if rule.needs_joint and source is not None else None
-    return Knowledge(positions=positions, azimuths=azimuths, current=np.asarray(pose[:2], dtype=float),
-                     heading=float(pose[2]), source=source, joint_cov=joint, own_position=own_pos,
-                     own_azimuth=own_az, first_azimuth=first_az, step_index=len(est.tracks[vehicle].steps),
-                     step=float(step), motion=motion, bearing_std=float(bearing_std), model_sigma=float(model_sigma),
-                     pending=np.asarray(pending, dtype=float).reshape(-1, 2), reference_range=reference_range)
+    pending = np.array(pending, dtype=float).reshape(-1, 2)
+    if not np.isfinite(pending).all():
+        raise InputError("pending targets must be finite")
+    return Knowledge(positions=positions, azimuths=azimuths, current=pose[:2], heading=float(pose[2]), source=source,
+                     joint_cov=joint, own_position=own_pos, own_azimuth=own_az, first_azimuth=first_az,
+                     step_index=len(est.tracks[vehicle].steps), step=float(step), motion=motion,
+                     bearing_std=float(bearing_std), model_sigma=float(model_sigma), pending=pending,
+                     reference_range=reference_range, from_estimator=True)

@@ -3,6 +3,7 @@ comparison choosing the same heading from the same knowledge."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -12,7 +13,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from robustloc.bridges.messages import Bearing
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import EstimatorConfig
-from robustloc.graphs.models import MotionNoise, azimuth
+from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient
 from robustloc.graphs.policy import (
     BASELINES,
     LOOKAHEAD_HORIZON,
@@ -163,6 +164,24 @@ def test_pending_moves_are_predicted_bearings():
     h = np.r_[0.0, 0.0, g]
     ref = np.linalg.inv(np.linalg.inv(joint) + np.outer(h, h) / 0.01)
     assert np.allclose(out, ref, atol=1e-12)
+    # several vehicles' pending bearings in one update: the information form of all of them,
+    # and the same as one update after another
+    rng = np.random.default_rng(8)
+    for p in range(1, 10):
+        a = rng.normal(size=(4, 4))
+        joint = a @ a.T * 1e-3 + np.eye(4) * 1e-4
+        at = src + rng.uniform(-2.0, 2.0, (p, 2))
+        info = np.linalg.inv(joint)
+        one_by_one = joint
+        for u in at:
+            g = azimuth_gradient(src, u)
+            info = info + np.outer(np.r_[0.0, 0.0, g], np.r_[0.0, 0.0, g]) / 0.01
+            one_by_one = predicted_update(one_by_one, src, u, 0.1)
+        both = predicted_update(joint, src, at, 0.1)
+        scale = np.abs(joint).max()
+        assert np.abs(both - np.linalg.inv(info)).max() <= 1e-12 * scale
+        assert np.abs(both - one_by_one).max() <= 1e-12 * scale
+        assert np.array_equal(both, both.T)
     k0 = _know(joint_cov=joint, positions=np.zeros((12, 2)) + np.arange(12)[:, None] * [0.01, 0.0],
                azimuths=np.linspace(1.5, 1.6, 12), current=np.array([0.11, 0.0]), own_position=np.array([0.11, 0.0]),
                own_azimuth=1.6)
@@ -204,8 +223,12 @@ def _comparison_heading(events, config: ServiceConfig, vehicle: int, rule: str, 
     know = knowledge_from_estimator(est, snaps[-1] if snaps else None, vehicle, rule, step=sc.step,
                                     motion=sc.motion_noise, bearing_std=sc.bearing_std, model_sigma=sc.model_sigma,
                                     pending=pending)
-    return next_heading(know, parse_rule(rule, guard=config.guard, candidates=config.candidates,
-                                         refine=config.refine))
+    rule = parse_rule(rule, guard=config.guard, candidates=config.candidates, refine=config.refine)
+    decision = next_heading(know, rule)
+    # the estimator's arrays skip the planner state's O(K) checks; checked, the same decision
+    assert know.from_estimator
+    assert next_heading(dataclasses.replace(know, from_estimator=False), rule) == decision
+    return decision
 
 
 MODES: set = set()
