@@ -618,9 +618,11 @@ class BearingArchive:
             return out
         return at
 
-    def rows_at_frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def rows_at_frame(self, poses=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(positions (K, 2), world azimuths (K,), effective sigmas (K,)) of every row at
-        the last build's frame (empty before the first build). Treated as independent,
+        the last build's frame (empty before the first build); rows on poses after that
+        frame's anchor (carried along the walk) at ``poses`` (the vehicle's estimates by
+        index) when given. Treated as independent,
         the rows carry the information of the archive's Gaussian model: a row of a pose
         with ``W = sum 1 / sigma_j^2`` over its rows and shared variance ``c`` has the
         sigma ``sigma_i sqrt(1 + c W)`` (``sqrt(sigma^2 + n c)`` for n equal rows)."""
@@ -628,6 +630,12 @@ class BearingArchive:
             return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
         a = self.rows.array
         _j, _r, u, c = self.frame.terms(a, jacobian=False)
+        if poses is not None:
+            # rows carried along the walk since the full build sit on their poses' estimates
+            later = np.flatnonzero(a[:, 0] > self.frame.anchor)
+            if len(later):
+                u[later] = np.array([np.asarray(poses[int(p)], dtype=float)[:2] for p in a[later, 0]])
+                c[later] = a[later, 8]
         sig0 = a[:, 2]
         _p, inv = np.unique(a[:, 0].astype(np.int64), return_inverse=True)
         w = np.bincount(inv, 1.0 / (sig0 * sig0))[inv]

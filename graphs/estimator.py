@@ -538,8 +538,8 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         """Every bearing in the graph as (u (K, 2), world azimuth (K,), sigma (K,)): the
         archive's rows (poses fixed, effective sigmas) and the window's at their estimates."""
         parts_u, parts_m, parts_s = [], [], []
-        for arc in self._archives.values():
-            u, m, sig = arc.rows_at_frame()
+        for v, arc in self._archives.items():
+            u, m, sig = arc.rows_at_frame(self.tracks[v].poses)
             parts_u.append(u)
             parts_m.append(m)
             parts_s.append(sig)

@@ -34,6 +34,11 @@ ENTRY_CHI2 = 4.0
 #: same profile rises by this much (1 sigma each side); below, the pseudo-linear estimate
 REPORT_CHI2 = 1.0
 
+#: a re-solved source replaces the incremental one only this many sigmas away (and with
+#: a chi^2 lower by ``resolve_chi2``): nearer, the incremental solution is not stuck, and
+#: the check's rows (poses fixed at their estimates) are cruder than the graph's
+RESOLVE_SIGMAS = 3.0
+
 #: fewest bearings (after the gate) the source enters with: at least 3 degrees of freedom
 #: left in its fit, so one early bearing cannot place it alone
 MIN_ENTRY_BEARINGS = 5
@@ -179,7 +184,9 @@ class GraphEstimatorRecovery:
     def _check_stuck(self) -> None:
         """Re-solve the source from range hypotheses (poses held at their estimates) each
         time the bearings in the graph have grown by ``resolve_growth``; when that lowers
-        their chi^2 by more than ``resolve_chi2``, rebuild the smoother there. Amortised
+        their chi^2 by more than ``resolve_chi2`` and lies more than RESOLVE_SIGMAS from the
+        estimate (under its covariance: a stuck solution is far, not a nudge that the
+        approximate rows of the check would prefer), rebuild the smoother there. Amortised
         O(1) a bearing; a rebuild is O(window + archive)."""
         c = self.config
         n = self.archived_bearings + self.window_bearings
@@ -195,7 +202,12 @@ class GraphEstimatorRecovery:
         except ObservabilityError:
             return
         now = float(source_chi2(self._source, u, m, sig, c.robust_loss, c.robust_k))
-        if now - sol.chi2 > c.resolve_chi2:
+        d = np.asarray(sol.source, dtype=float) - self._source
+        try:
+            far = float(d @ np.linalg.solve(self._source_cov, d)) > RESOLVE_SIGMAS**2
+        except (np.linalg.LinAlgError, TypeError, ValueError):
+            far = True
+        if now - sol.chi2 > c.resolve_chi2 and far:
             log.info("source re-solved: chi2 %.1f -> %.1f; rebuilding the smoother", now, sol.chi2)
             self._rebuild(sol.source)
             self.resolves += 1
@@ -267,7 +279,7 @@ class GraphEstimatorRecovery:
                 graph.add(self._merged_factor(key, frame, m))
                 tags.append(("merged", m))
         s0 = np.asarray(source, dtype=float)
-        frames = {v: arc.frame for v, arc in self._archives.items()}   # restored if GTSAM refuses
+        frames = {v: (arc.frame, arc.chain) for v, arc in self._archives.items()}   # restored if GTSAM refuses
         for v, f in self._archive_factors(s0, values, force=True):
             graph.add(f)
             tags.append(("chunk", v))
@@ -275,8 +287,8 @@ class GraphEstimatorRecovery:
             smoother.update(graph, values, stamps)
             indices = list(smoother.getISAM2Result().getNewFactorsIndices())
         except RuntimeError as exc:
-            for v, fr in frames.items():
-                self._archives[v].frame = fr
+            for v, (fr, ch) in frames.items():
+                self._archives[v].frame, self._archives[v].chain = fr, ch
             log.warning("rebuild at the re-solved source failed (%s); keeping the incremental solution",
                         str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
             return
@@ -311,6 +323,7 @@ class GraphEstimatorRecovery:
         self._pending, self._values = [], gtsam.Values()
         self._window, self._pose_tick = {}, {}
         self._merged, self._merge_pending = {}, []
+        self._gate_covs = {}
         self._archives = {v: BearingArchive() for v in self.tracks}
         self._chunks = {}
         self._pending_on = {}

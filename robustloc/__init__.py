@@ -14,9 +14,10 @@ already-loaded BLAS is limited through ``threadpoolctl``.
 import os as _os
 
 _BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-if not any(v in _os.environ for v in _BLAS_VARS):
-    for _var in _BLAS_VARS:
-        _os.environ[_var] = "1"
+_CHOSEN = any(v in _os.environ for v in _BLAS_VARS)     # the user's choice wins
+for _var in _BLAS_VARS:
+    _os.environ.setdefault(_var, "1")
+if not _CHOSEN:
     try:
         from threadpoolctl import threadpool_limits as _limits
     except ImportError:   # pragma: no cover - a dependency; without it only the variables act

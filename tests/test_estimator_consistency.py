@@ -250,13 +250,13 @@ def _streamed(per_pose, seed, frame):
     return snap, batch_optimum(est)
 
 
-@pytest.mark.parametrize("per_pose,frame,gap", [(4, "world", 0.6), (20, "world", 1.0), (20, "body", 0.6)])
+@pytest.mark.parametrize("per_pose,frame,gap", [(4, "world", 0.6), (20, "world", 0.7), (20, "body", 0.7)])
 def test_several_bearings_a_pose_keep_the_batch_covariance_when_odometry_dominates(per_pose, frame, gap):
     """A streaming sensor with dominant odometry: the bearings of one pose share its
     error (and, in the body frame, its heading's). The source covariance stays the batch
     optimum's (determinant ratio within [0.85, 1.2]; it was 0.65 at 4 bearings a pose and
     0.21 at 20 when the archive treated them as independent) and the estimate within
-    ``gap`` batch standard deviations of the optimum (measured at most 0.36 / 0.86 / 0.39
+    ``gap`` batch standard deviations of the optimum (measured at most 0.25 / 0.34 / 0.38
     over 10 seeds)."""
     for seed in (0, 1):
         snap, best = _streamed(per_pose, seed, frame)
