@@ -81,6 +81,8 @@ RULES: tuple[str, ...] = (
     "random", "straight", "circle",
 )
 FALLBACK = "identification-d"
+#: rules that need the truth (sim.oracle): only ``robustloc compare`` runs them
+COMPARE_ONLY_RULES = ("oracle-d",)
 
 
 @dataclass(frozen=True)
@@ -144,6 +146,9 @@ def canonical_rule_name(name) -> str:
     if not isinstance(name, str):
         raise InputError(f"rule name must be a string, got {name!r}")
     text = name.strip().lower()
+    if text in COMPARE_ONLY_RULES:
+        raise InputError(f"{text} plans with the true source, which only a simulation knows: "
+                         f"it is a strategy of robustloc compare, not a rule the service can run")
     if text in BASELINES or text == PAPER_RULE:
         return text
     fam, sep, crit = text.partition("-")

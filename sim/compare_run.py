@@ -10,7 +10,9 @@ Simulated robot (paper §3.3, DESIGN §3):
   noise, ``m = wrap(atan2(s - u_true) + e)``, in the world frame, or in the body frame of
   the true heading for ``sensor_frame = "body"``; one at the start, one after each step;
 - headings: the service's decision rule, ``graphs.policy.next_heading``, on the knowledge
-  ``graphs.policy.knowledge_from_estimator`` reads off the estimator.
+  ``graphs.policy.knowledge_from_estimator`` reads off the estimator; an oracle strategy
+  (:mod:`robustloc.sim.oracle`) plans on the truth instead (the true source, the true
+  positions' Fisher information) and drives the same estimator.
 
 Randomness: the run's :class:`numpy.random.SeedSequence` is ``SeedSequence([seed, run])``;
 ``sim.sensors.noise_streams`` spawns three independent streams from it (motion, bearing,
@@ -30,13 +32,16 @@ from robustloc.errors import RobustlocError
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
 from robustloc.graphs.models import azimuth_gradient, wrap_angle
 from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
+from robustloc.sim.oracle import info_bound, is_oracle, oracle_heading
 from robustloc.sim.scenarios import Scenario
 from robustloc.sim.sensors import Goniometer, noise_streams
 
-#: runs.csv columns, in order. Units: m, rad; ``crlb`` = sqrt(tr(J^-1)) m; nan when undefined.
+#: runs.csv columns, in order. Units: m, rad; ``crlb`` = sqrt(tr(J^-1)) m and ``info_bound`` =
+#: det(J)^(-1/4) m (sim.oracle.info_bound) of the known-position Fisher information J of the
+#: path so far at the truth; nan when undefined.
 COLUMNS = ("strategy", "estimator", "run", "seed", "step", "true_x", "true_y", "est_x", "est_y", "error",
            "observable", "robot_x", "robot_y", "distance", "heading", "criterion", "criterion_value",
-           "mode", "crlb", "nees")
+           "mode", "crlb", "nees", "info_bound")
 
 
 @dataclass(frozen=True)
@@ -137,7 +142,8 @@ def simulate_run(spec: RunSpec) -> RunResult:
     motion, step, noise = scn.motion_noise, scn.step, scn.bearing_noise_model
     frame = scn.sensor_frame
     gonio = Goniometer(src, frame, rng_bearing)
-    rule = parse_rule(spec.strategy, guard=spec.guard, candidates=spec.candidates)
+    oracle = is_oracle(spec.strategy)
+    rule = None if oracle else parse_rule(spec.strategy, guard=spec.guard, candidates=spec.candidates)
     initial_range = float(np.hypot(*(src - u_true)))
     est = make_estimator(spec.estimator, EstimatorConfig(bearing_std=scn.bearing_std, motion=motion))
     est.add_vehicle(1, (u_true[0], u_true[1], th_true))
@@ -154,7 +160,10 @@ def simulate_run(spec: RunSpec) -> RunResult:
     crash = ""
     alpha = float(est.pose(1)[2])
     for k in range(1, spec.steps + 1):
-        if not crash:
+        if oracle:
+            dec = oracle_heading(crlb.info, src, u_true, step=step, bearing_std=scn.bearing_std,
+                                 initial_range=initial_range, horizon=spec.steps - k + 1, candidates=spec.candidates)
+        elif not crash:
             know = knowledge_from_estimator(est, snap, 1, rule, step=step, motion=motion, bearing_std=scn.bearing_std,
                                             model_sigma=scn.model_sigma, reference_range=initial_range)
             try:
@@ -191,6 +200,6 @@ def simulate_run(spec: RunSpec) -> RunResult:
         rows.append((spec.strategy, spec.estimator, spec.run, seed_word, k, float(src[0]), float(src[1]),
                      ex, ey, err, int(bool(snap is not None and snap.observable)), float(u_true[0]),
                      float(u_true[1]), float(np.hypot(*(src - u_true))), alpha, dec.used, dec.score, dec.mode,
-                     crlb.sqrt_trace(), nees))
+                     crlb.sqrt_trace(), nees, info_bound(crlb.info)))
     return RunResult(spec, tuple(rows), time.perf_counter() - t0, failures, time.process_time() - c0, crash,
                      planner_errors)

@@ -26,8 +26,9 @@ import numpy as np
 from robustloc.sim.strategies import family
 
 _FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens",
-                   "lookahead": "Purples", "expected": "YlOrBr", "paper": "Reds", "baseline": "Greys"}
-_FAMILY_ORDER = ("identification", "uncertainty", "posterior", "lookahead", "expected", "paper", "baseline")
+                   "lookahead": "Purples", "expected": "YlOrBr", "paper": "Reds", "baseline": "Greys",
+                   "oracle": "copper"}
+_FAMILY_ORDER = ("identification", "uncertainty", "posterior", "lookahead", "expected", "paper", "baseline", "oracle")
 _STYLES = ("-", "--", ":")
 
 

@@ -64,10 +64,10 @@ def _num(v):
 
 
 def arrays(results: list[RunResult], strategies, runs: int, steps: int) -> dict[str, dict[str, np.ndarray]]:
-    """strategy -> column -> (runs, steps) array (error, distance, crlb, nees, robot_x, robot_y)."""
-    col = {name: COLUMNS.index(name) for name in ("error", "distance", "crlb", "nees", "robot_x", "robot_y", "run", "step")}
-    out = {s: {c: np.full((runs, steps), np.nan) for c in ("error", "distance", "crlb", "nees", "robot_x", "robot_y")}
-           for s in strategies}
+    """strategy -> column -> (runs, steps) array (error, distance, crlb, nees, robot_x, robot_y, info_bound)."""
+    cols = ("error", "distance", "crlb", "nees", "robot_x", "robot_y", "info_bound")
+    col = {name: COLUMNS.index(name) for name in cols + ("run", "step")}
+    out = {s: {c: np.full((runs, steps), np.nan) for c in cols} for s in strategies}
     for res in results:
         a = out[res.spec.strategy]
         for row in res.rows:
@@ -168,6 +168,12 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     }
     if baseline != REFERENCE and REFERENCE in data:
         summary["paired_identification_d"] = paired_block(data, config.strategies, REFERENCE, cps[-1:], rng)
+    oracles = [s for s in config.strategies if family(s) == "oracle"]
+    if oracles:
+        summary["oracle"] = {"name": oracles[0],
+                             "info_bound": paired_block(data, config.strategies, oracles[0], cps[-1:], rng,
+                                                        "info_bound"),
+                             "error": paired_block(data, config.strategies, oracles[0], cps[-1:], rng)}
     summary["claims"] = claims(summary)
     return summary
 
@@ -181,8 +187,10 @@ def _json_stats(stats: dict) -> dict:
             for k, v in stats.items()}
 
 
-def paired_block(data, strategies, baseline: str, cps, rng: np.random.Generator) -> dict[str, dict[str, dict]]:
-    """strategy -> checkpoint -> paired statistics of its per-run errors against ``baseline``'s
+def paired_block(data, strategies, baseline: str, cps, rng: np.random.Generator,
+                 column: str = "error") -> dict[str, dict[str, dict]]:
+    """strategy -> checkpoint -> paired statistics of its per-run ``column`` (the error, or
+    another smaller-is-better quantity such as ``info_bound``) against ``baseline``'s
     (:func:`robustloc.sim.stats.paired_comparison`), with ``wilcoxon_p_holm`` (Holm over the
     strategies compared at that checkpoint) and ``verdict`` ("lower" / "higher" / "not
     significant" at :data:`ALPHA`); {} when the baseline was not run."""
@@ -191,8 +199,8 @@ def paired_block(data, strategies, baseline: str, cps, rng: np.random.Generator)
     others = [s for s in strategies if s != baseline]
     out: dict[str, dict[str, dict]] = {s: {} for s in others}
     for cp in cps:
-        b = data[baseline]["error"][:, cp - 1]
-        raw = {s: paired_comparison(data[s]["error"][:, cp - 1], b, rng) for s in others}
+        b = data[baseline][column][:, cp - 1]
+        raw = {s: paired_comparison(data[s][column][:, cp - 1], b, rng) for s in others}
         for s, p_adj in zip(others, holm([raw[s]["wilcoxon_p"] for s in others])):
             r = raw[s]
             r["wilcoxon_p_holm"] = p_adj
@@ -354,6 +362,7 @@ def markdown(summary: dict, command: str) -> str:
             cells += [f"{_steps(st[str(a)]['median'], steps)} [{_steps(st[str(a)]['ci'][0], steps)}, "
                       f"{_steps(st[str(a)]['ci'][1], steps)}]" for a in levels]
             lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines += oracle_markdown(summary)
     lines += ["", "## The paper's claims, checked", ""]
     c = summary["claims"]
 
@@ -393,6 +402,32 @@ def markdown(summary: dict, command: str) -> str:
                "positions (σ_m = bound/√3); the bearing noise is bounded-uniform, so ratios near or below 1 are "
                "possible."), ""]
     return "\n".join(lines)
+
+
+def oracle_markdown(summary: dict) -> list[str]:
+    """summary.md's section on the gap to the oracle (lines), [] when no oracle was run."""
+    o = summary.get("oracle")
+    if not o:
+        return []
+    name, last = o["name"], summary["checkpoints"][-1]
+    beaten = [s for s, b in o["info_bound"].items() if b[last]["verdict"] == "lower"]
+    lines = ["", f"## Gap to the oracle ({name})", "",
+             (f"{name} knows the true source and plans, over the steps left to step {last}, the known-position "
+              "Fisher information at the truth (D-optimality: it maximises det J, J = Σ g gᵀ/σ_m² over the true "
+              "positions). Info bound = det(J)^(-1/4) of the driven path at the last step, m (the geometric "
+              "mean of the CRLB's semi-axes): the quantity the oracle optimises. Ratio = the paired median of the "
+              f"per-run ratio strategy / {name}, with its bootstrap 95 % CI and verdict as above (Holm over the "
+              "strategies); > 1: the oracle did better. The error ratio is reported beside it, but the oracle is "
+              "a bound on the information, not on an estimator's error."), "",
+             f"| strategy | info bound ratio @{last} [CI] | verdict | error ratio @{last} [CI] | verdict |",
+             "|---|---|---|---|---|"]
+    for s in o["info_bound"]:
+        ib, er = o["info_bound"][s][last], o["error"][s][last]
+        lines.append(f"| {s} | {_ci(ib['median_ratio'], ib['median_ratio_ci'], 3)} | {ib['verdict']} | "
+                     f"{_ci(er['median_ratio'], er['median_ratio_ci'], 3)} | {er['verdict']} |")
+    lines += ["", (f"No strategy has a significantly smaller info bound than {name}: "
+                   + ("**holds**." if not beaten else f"**does not hold** ({', '.join(beaten)})."))]
+    return lines
 
 
 def seeds_markdown(summaries: list[dict], command: str) -> str:
