@@ -36,6 +36,8 @@ UNKNOWN_JSON5 = '{ mode: "peer", bogus: 3 }\n'
     (["demo", "--max-steps", "0", "--out", "{tmp}/out"], "--steps"),
     (["demo", "--out", "{tmp}/afile/x"], "in the way"),
     (["demo", "--criterion", "greedy-d", "--out", "{tmp}/out"], "unknown rule"),
+    (["demo", "--criterion", "oracle-d", "--out", "{tmp}/out"], "true source"),
+    (["serve", "--criterion", "oracle-d", "--journal", "{tmp}/j.db"], "true source"),
     (["serve", "--criterion", "lookahead-d", "--candidates", "100000", "--journal", "{tmp}/j.db"], "budget"),
     (["serve", "--scenario", "nope", "--journal", "{tmp}/j.db"], "unknown scenario"),
     (["serve", "--zenoh-listen", "foo/bar", "--journal", "{tmp}/j.db"], "foo"),

@@ -1,0 +1,75 @@
+"""The offline oracle (sim/oracle.py): compare-only, and never beaten by more than noise on
+the quantity it optimises (the known-position Fisher information at the truth)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robustloc.errors import ConfigError, InputError
+from robustloc.graphs.policy import parse_rule
+from robustloc.service.config import ServiceConfig
+from robustloc.sim.compare import compare
+from robustloc.sim.compare_run import CrlbAccumulator
+from robustloc.sim.oracle import info_bound, oracle_heading
+from robustloc.sim.strategies import family, parse_strategies
+
+
+def test_the_service_and_the_config_api_refuse_the_oracle_in_one_line():
+    with pytest.raises(InputError, match="true source") as exc:
+        parse_rule("oracle-d")
+    assert "\n" not in str(exc.value) and "compare" in str(exc.value)
+    with pytest.raises(ConfigError, match="criterion: oracle-d plans with the true source"):
+        ServiceConfig(criterion="Oracle-D")
+    base = ServiceConfig()
+    with pytest.raises(ConfigError, match="true source"):
+        base.with_changes({"criterion": "oracle-d"}, runtime_only=True)
+    assert base.criterion == "posterior-d"
+    assert parse_strategies("identification-d,oracle-d") == ("identification-d", "oracle-d")
+    assert family("oracle-d") == "oracle"
+
+
+def test_info_bound_is_the_geometric_mean_of_the_crlb_semi_axes():
+    assert info_bound(np.diag([4.0, 1.0 / 4.0])) == pytest.approx(1.0)
+    assert info_bound(np.diag([100.0, 1.0])) == pytest.approx((0.1 * 1.0) ** 0.5)
+    assert info_bound(np.array([[1.0, 1.0], [1.0, 1.0]])) == math.inf
+
+
+def test_the_oracle_plans_the_information_at_the_truth():
+    """With one bearing from the start, the best straight leg of H bearings at the truth: a
+    brute-force scan of the same objective (det J after the leg) agrees with the oracle."""
+    src, cur, r, sigma = np.array([0.0, 1.0]), np.zeros(2), 0.01, math.radians(10) / math.sqrt(3)
+    acc = CrlbAccumulator(src, sigma)
+    acc.add(cur)
+    dec = oracle_heading(acc.info, src, cur, step=r, bearing_std=sigma, initial_range=1.0, horizon=30,
+                         candidates=360, refine=True)
+
+    def det_after(alpha):
+        a = CrlbAccumulator(src, sigma)
+        a.info = acc.info + np.eye(2) / 10.0**2
+        for k in range(1, 31):
+            a.add(cur + k * r * np.array([math.cos(alpha), math.sin(alpha)]))
+        return np.linalg.det(a.info)
+
+    grid = np.linspace(-math.pi, math.pi, 7201)
+    best = max(det_after(a) for a in grid)
+    assert det_after(dec.heading) >= best * (1 - 1e-6)
+    assert dec.mode == "oracle"
+
+
+def test_no_rule_beats_the_oracle_by_more_than_noise(tmp_path):
+    """Paired over 8 seeded runs of 60 steps, the final info bound det(J)^(-1/4) (what the
+    oracle minimises): no rule's median ratio to the oracle's is significantly below 1 (its
+    CI and the Holm-adjusted Wilcoxon test), and identification-d's is significantly above."""
+    res = compare("paper-2016", runs=8, steps=60, strategies="identification-d,posterior-d,lookahead-d,expected-d,oracle-d",
+                  guard=False, candidates=90, out=tmp_path, figures=False, seed=3)
+    gap = res.summary["oracle"]["info_bound"]
+    assert set(gap) == {"identification-d", "posterior-d", "lookahead-d", "expected-d"}
+    for name, block in gap.items():
+        assert block["60"]["verdict"] != "lower", (name, block["60"])
+        assert block["60"]["median_ratio_ci"][1] >= 1.0, (name, block["60"])
+    assert gap["identification-d"]["60"]["verdict"] == "higher"
+    md = (tmp_path / "summary.md").read_text()
+    assert "Gap to the oracle (oracle-d)" in md and "than oracle-d: **holds**" in md
