@@ -27,7 +27,8 @@ covariance can do on those data).
 ``--steps N`` truncates every case at step N (the batch then gives the floor at that
 checkpoint).
 
-Distances: ``distance`` scales the paper's source range (100 step lengths); a far case
+The cases (geometries and noise kinds) are :data:`robustloc.sim.scenarios.CASES`, the ones
+``robustloc compare --grid`` runs by name. Distances: ``distance`` scales the paper's source range (100 step lengths); a far case
 keeps its angular sweep by scaling the step by sqrt(distance) and the number of steps by
 sqrt(distance) (``far-5x-paper`` keeps the paper's step and 120 steps: the users' case).
 """
@@ -40,74 +41,16 @@ import math
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
 from robustloc.errors import RobustlocError
 from robustloc.graphs.batch import batch_optimum, marginal_at
 from robustloc.graphs.estimator import EstimatorConfig, GraphEstimator
-from robustloc.graphs.models import BearingNoise, MotionNoise, azimuth, azimuth_gradient, uniform_std, wrap_angle
+from robustloc.graphs.models import azimuth, azimuth_gradient, wrap_angle
 from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
-
-PAPER_BOUND = math.radians(10.0)
-
-
-@dataclass(frozen=True)
-class Case:
-    """One scenario of the grid (paper-2016 by default)."""
-
-    name: str = "paper"
-    distance: float = 1.0          # source range, x the paper's 1 m
-    step: float | None = None      # default 0.01 * sqrt(distance)
-    steps: int | None = None       # default 120 * sqrt(distance)
-    noise: str = "uniform"         # uniform | gaussian | student-t
-    noise_scale: float = 1.0       # bearing std, x the paper's
-    dof: float = 3.0
-    outlier_rate: float = 0.0      # gross outliers, uniform on the circle
-    odometry_scale: float = 1.0    # motion-noise bounds, x the paper's
-    direction: float = 90.0        # deg, source azimuth from the start
-
-    @property
-    def r(self) -> float:
-        return self.step if self.step is not None else 0.01 * math.sqrt(self.distance)
-
-    @property
-    def n(self) -> int:
-        return self.steps if self.steps is not None else int(round(120 * math.sqrt(self.distance)))
-
-    @property
-    def sigma(self) -> float:
-        return uniform_std(PAPER_BOUND) * self.noise_scale
-
-    @property
-    def bearing_noise(self) -> BearingNoise:
-        return BearingNoise(self.noise, self.sigma, self.dof, self.outlier_rate)
-
-    @property
-    def motion(self) -> MotionNoise:
-        return MotionNoise(0.01 * self.odometry_scale, math.radians(0.1) * self.odometry_scale)
-
-
-CASES = {c.name: c for c in [
-    Case("paper"),
-    Case("far-5x-paper", distance=5.0, step=0.01, steps=120),
-    Case("far-5x", distance=5.0),
-    Case("far-20x", distance=20.0),
-    Case("noise-3x", noise_scale=3.0),
-    Case("gaussian", noise="gaussian"),
-    Case("gaussian-3x-far-5x", noise="gaussian", noise_scale=3.0, distance=5.0),
-    Case("student-t", noise="student-t"),
-    Case("student-t-far-5x", noise="student-t", distance=5.0),
-    Case("outliers-5pc", outlier_rate=0.05),
-    Case("outliers-5pc-gaussian", noise="gaussian", outlier_rate=0.05),
-    Case("odometry-10x", odometry_scale=10.0),
-    Case("odometry-50x", odometry_scale=50.0),
-    Case("odometry-100x", odometry_scale=100.0),
-    Case("odometry-50x-far-5x", odometry_scale=50.0, distance=5.0),
-    Case("odometry-100x-noise-3x", odometry_scale=100.0, noise_scale=3.0),
-    Case("near-0.3x", distance=0.3),
-]}
+from robustloc.sim.scenarios import CASES, Case
 
 
 def bearing_error(case: Case, rng: np.random.Generator) -> float:

@@ -10,6 +10,9 @@ simulated robot of :mod:`robustloc.sim.compare_run`, then writes to ``--out``:
   the paper's claims checked, from :mod:`robustloc.sim.report`;
 - ``trajectories.png``, ``error.png``, ``paired.png``, ``crlb.png``: :mod:`robustloc.sim.plots`.
 
+``--seeds`` runs one comparison per seed side by side; ``--grid FILE`` one per scenario of a
+grid file (:mod:`robustloc.sim.grid`).
+
 This module is the runner and the CLI: configuration, the (parallel) runs, runs.csv,
 and the order in which the files are written.
 
@@ -238,6 +241,10 @@ def register(subparsers) -> None:
     p.add_argument("--strategies", default=None, help=f"comma-separated subset of: {', '.join(STRATEGIES)}")
     p.add_argument("--estimator", default="graph", help="graph (GTSAM iSAM2, default) or implicit (pseudo-linear)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    p.add_argument("--grid", default=None, metavar="FILE",
+                   help="a grid file (TOML): strategies x scenarios in one run, OUT/<scenario>/ each and "
+                        "OUT/grid.md, grid.json, grid.png; the file's settings replace --runs, --steps, "
+                        "--strategies, --seed, --estimator, --candidates, --baseline, --no-guard")
     p.add_argument("--seeds", default=None,
                    help="comma-separated seeds: one comparison per seed in OUT/seed-N and OUT/seeds.md side by side")
     p.add_argument("--candidates", type=int, default=360, help="candidate headings per plan (default 360)")
@@ -251,6 +258,17 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
+    if args.grid is not None:
+        from robustloc.sim.grid import compare_grid
+
+        result, _ = compare_grid(args.grid, out=args.out, jobs=args.jobs, figures=not args.no_figures,
+                                 progress=not args.quiet and sys.stderr.isatty(),
+                                 command="robustloc compare " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["compare"]
+                                 else None)
+        if not args.quiet:
+            print(f"wrote {Path(args.out) / 'grid.md'} ({len(result['table'])} scenarios x "
+                  f"{len(result['strategies'])} strategies)")
+        return 0
     strategies = parse_strategies(args.strategies)   # unknown name -> ConfigError before any work
     kwargs = {"runs": args.runs, "steps": args.steps, "strategies": strategies, "estimator": args.estimator,
               "jobs": args.jobs, "guard": not args.no_guard, "candidates": args.candidates, "baseline": args.baseline,

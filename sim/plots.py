@@ -305,23 +305,64 @@ def crlb_figure(config, data, summary, command=None):
     return fig
 
 
+def grid_figure(result: dict, command: str | None = None):
+    """``robustloc compare --grid``: rows scenario, columns strategy; colour = log of the paired
+    median error ratio to the baseline at the last step (blue lower, red higher), text = the
+    ratio (* significant), divergent runs and NEES."""
+    import matplotlib.colors as mcolors
+
+    plt = _pyplot()
+    rows, cols = list(result["table"]), result["strategies"]
+    ratio = np.full((len(rows), len(cols)), np.nan)
+    for i, scn in enumerate(rows):
+        for j, s in enumerate(cols):
+            r = result["table"][scn][s]["ratio"]
+            ratio[i, j] = 1.0 if r is None else r
+    fig, ax = plt.subplots(figsize=(1.9 * len(cols) + 2.6, 0.75 * len(rows) + 2.0))
+    norm = mcolors.LogNorm(vmin=0.25, vmax=4.0)
+    im = ax.imshow(np.clip(ratio, 0.25, 4.0), cmap="RdBu_r", norm=norm, aspect="auto")
+    for i, scn in enumerate(rows):
+        for j, s in enumerate(cols):
+            c = result["table"][scn][s]
+            head = "baseline" if c["ratio"] is None else f"{c['ratio']:.2f}" + (
+                "*" if c["verdict"] in ("lower", "higher") else "")
+            nees = "–" if c["nees"] is None else f"{c['nees']:.1f}"
+            ax.text(j, i, f"{head}\n{c['divergent_runs']} div, NEES {nees}", ha="center", va="center", fontsize=7.5)
+    ax.set_xticks(range(len(cols)), cols, rotation=25, ha="right", fontsize=8.5)
+    ax.set_yticks(range(len(rows)), rows, fontsize=8.5)
+    bar = fig.colorbar(im, ax=ax, fraction=0.04)
+    ticks = (0.25, 0.5, 0.7, 1.0, 1.5, 2.0, 4.0)
+    bar.set_ticks(ticks, labels=[f"{t:g}" for t in ticks])
+    bar.ax.minorticks_off()
+    bar.set_label(f"error ratio to {result['baseline']}, log scale", fontsize=8)
+    ax.set_xlabel("strategy")
+    ax.set_ylabel("scenario")
+    fig.suptitle(f"Paired median error ratio to {result['baseline']} at the last step\n* significant (CI excludes 1, "
+                 f"Holm p < 0.05); {result['runs']} runs, seed {result['seed']}, {result['estimator']} estimator, "
+                 f"trap guard {'on' if result['guard'] else 'off'}", fontsize=9)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    stamp(fig, command)
+    return fig
+
+
+def save_figure(fig, path: Path) -> Path:
+    """Save ``fig`` as a PNG at ``path`` and close it."""
+    plt = _pyplot()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
 def write_figures(out: Path, config, data, summary, command: str | None = None) -> tuple[Path, ...]:
     """Write trajectories.png, error.png, paired.png and crlb.png into ``out``; returns their paths.
 
     ``data``: strategy -> column -> (runs, steps) array (:func:`robustloc.sim.report.arrays`)."""
-    plt = _pyplot()
     figures = (("trajectories.png", trajectories_figure(config, data, summary, command)),
                ("error.png", error_figure(config, data, summary, command)),
                ("paired.png", paired_figure(config, summary, command)),
                ("crlb.png", crlb_figure(config, data, summary, command)))
-    paths = []
-    for name, fig in figures:
-        p = Path(out) / name
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
-    return tuple(paths)
+    return tuple(save_figure(fig, Path(out) / name) for name, fig in figures)
 
 
-__all__ = ["colours", "crlb_figure", "error_figure", "map_axes", "map_limits", "map_xy", "paired_figure",
+__all__ = ["colours", "crlb_figure", "error_figure", "grid_figure", "save_figure", "map_axes", "map_limits", "map_xy", "paired_figure",
            "stamp", "trajectories_figure", "write_figures"]

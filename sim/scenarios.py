@@ -22,12 +22,18 @@ TOML keys (all optional, defaults = paper-2016)::
     outlier_rate = 0.0           # fraction of bearings uniformly wrong on the circle
     model_sigma = 0.0            # sigma_f, model discrepancy of the implicit residual, m
     sensor_frame = "world"       # "world" (goniometer azimuth) or "body" (bearing in robot frame)
+
+:data:`CASES` are the estimator grid's geometries and noise kinds (paper-2016 with the source
+farther or nearer, other bearing-noise kinds and scales, outliers, worse odometry), as
+:class:`Case` s; ``load_scenario`` accepts their names too, so ``benchmarks/estimator_grid.py``
+and ``robustloc compare --grid`` run the same scenarios.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -86,9 +92,84 @@ PRESETS: dict[str, Scenario] = {
 }
 
 
+@dataclass(frozen=True)
+class Case:
+    """One scenario of the estimator grid: paper-2016 with the source ``distance`` x farther
+    (at ``direction`` deg from the start, north = 0), the step scaled by sqrt(distance) and
+    the run by sqrt(distance) unless given (so a far case keeps its angular sweep), the
+    bearing noise of kind ``noise`` with ``noise_scale`` x the paper's std (``dof``,
+    ``outlier_rate`` as in BearingNoise), the odometry bounds ``odometry_scale`` x the paper's."""
+
+    name: str = "paper"
+    distance: float = 1.0          # source range, x the paper's 1 m
+    step: float | None = None      # default 0.01 * sqrt(distance)
+    steps: int | None = None       # default 120 * sqrt(distance)
+    noise: str = "uniform"         # uniform | gaussian | student-t
+    noise_scale: float = 1.0       # bearing std, x the paper's
+    dof: float = 3.0
+    outlier_rate: float = 0.0      # gross outliers, uniform on the circle
+    odometry_scale: float = 1.0    # motion-noise bounds, x the paper's
+    direction: float = 90.0        # deg, source azimuth from the start
+
+    @property
+    def r(self) -> float:
+        return self.step if self.step is not None else 0.01 * math.sqrt(self.distance)
+
+    @property
+    def n(self) -> int:
+        return self.steps if self.steps is not None else int(round(120 * math.sqrt(self.distance)))
+
+    @cached_property
+    def scenario(self) -> Scenario:
+        """The case as a simulation scenario (mission model + truth)."""
+        paper = MISSIONS["paper-2016"]
+        a = math.radians(self.direction)
+        return _with_truth(paper.with_(name=self.name, step=self.r, bearing_noise=self.noise,
+                                       bearing_bound_deg=paper.bearing_bound_deg * self.noise_scale,
+                                       bearing_dof=self.dof, outlier_rate=self.outlier_rate,
+                                       step_rel_bound=paper.step_rel_bound * self.odometry_scale,
+                                       heading_bound_deg=paper.heading_bound_deg * self.odometry_scale),
+                           source=(self.distance * math.cos(a), self.distance * math.sin(a)), steps=self.n)
+
+    @property
+    def sigma(self) -> float:
+        return self.scenario.bearing_std
+
+    @property
+    def bearing_noise(self):
+        return self.scenario.bearing_noise_model
+
+    @property
+    def motion(self):
+        return self.scenario.motion_noise
+
+
+CASES: dict[str, Case] = {c.name: c for c in [
+    Case("paper"),
+    Case("far-5x-paper", distance=5.0, step=0.01, steps=120),
+    Case("far-5x", distance=5.0),
+    Case("far-20x", distance=20.0),
+    Case("noise-3x", noise_scale=3.0),
+    Case("gaussian", noise="gaussian"),
+    Case("gaussian-3x-far-5x", noise="gaussian", noise_scale=3.0, distance=5.0),
+    Case("student-t", noise="student-t"),
+    Case("student-t-far-5x", noise="student-t", distance=5.0),
+    Case("outliers-5pc", outlier_rate=0.05),
+    Case("outliers-5pc-gaussian", noise="gaussian", outlier_rate=0.05),
+    Case("odometry-10x", odometry_scale=10.0),
+    Case("odometry-50x", odometry_scale=50.0),
+    Case("odometry-100x", odometry_scale=100.0),
+    Case("odometry-50x-far-5x", odometry_scale=50.0, distance=5.0),
+    Case("odometry-100x-noise-3x", odometry_scale=100.0, noise_scale=3.0),
+    Case("near-0.3x", distance=0.3),
+]}
+
+
 def load_scenario(name_or_path: str | Path) -> Scenario:
-    """A preset by name, or a TOML file (keys as in the module docstring)."""
-    path = scenario_path(name_or_path, PRESETS)
+    """A preset or a :data:`CASES` name, or a TOML file (keys as in the module docstring)."""
+    if str(name_or_path) in CASES and str(name_or_path) not in PRESETS:
+        return CASES[str(name_or_path)].scenario
+    path = scenario_path(name_or_path, {**PRESETS, **CASES})
     if path is None:
         return PRESETS[str(name_or_path)]
     data = read_scenario_file(path)

@@ -1,0 +1,216 @@
+"""``robustloc compare --grid FILE``: strategies x scenarios in one run.
+
+The grid file (TOML) names the scenarios and the strategies and the comparison's settings::
+
+    strategies = ["identification-d", "expected-d", "oracle-d"]   # rule names, oracle-d allowed
+    scenarios = ["paper-2016", "student-t", "far-5x-paper", "scenarios/far-source.toml"]
+    runs = 40                 # per strategy and scenario
+    steps = 120               # optional: default each scenario's own run length
+    seed = 0
+    guard = false             # the trap guard of the uncertainty/posterior/lookahead families
+    estimator = "graph"       # or "implicit"
+    candidates = 360
+    baseline = "identification-d"
+
+A scenario is a preset (``sim.scenarios.PRESETS``), a case of the estimator grid
+(``sim.scenarios.CASES``: the noise kinds and geometries that ``benchmarks/estimator_grid.py``
+runs) or a .toml scenario file, relative to the grid file's folder. Each scenario's
+comparison (:func:`robustloc.sim.compare.compare`) goes to ``OUT/<scenario>/``; then
+``OUT/grid.md``, ``OUT/grid.json`` and ``OUT/grid.png`` hold one table and one figure: rows
+scenario, columns strategy, each cell the paired median error ratio to the baseline at the
+last step with its verdict, the divergent runs and the NEES.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from robustloc.errors import ConfigError
+from robustloc.sim.compare import ESTIMATORS, CompareResult, compare
+from robustloc.sim.report import AWARE_FAMILIES, REFERENCE
+from robustloc.sim.scenarios import Scenario, load_scenario
+from robustloc.sim.strategies import family, parse_strategies
+
+#: keys of a grid file
+GRID_KEYS = ("strategies", "scenarios", "runs", "steps", "seed", "guard", "estimator", "candidates", "baseline")
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A grid file, validated: scenarios (loaded), strategy names and the comparison's settings."""
+
+    scenarios: tuple[Scenario, ...]
+    strategies: tuple[str, ...]
+    runs: int = 40
+    steps: int | None = None
+    seed: int = 0
+    guard: bool = True
+    estimator: str = "graph"
+    candidates: int = 360
+    baseline: str = REFERENCE
+
+
+def load_grid(path: str | Path) -> Grid:
+    """Read and check a grid file (module docstring); ConfigError naming the file otherwise."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"grid file not found: {path}") from None
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"cannot read grid file {path}: {exc}") from exc
+    unknown = sorted(set(data) - set(GRID_KEYS))
+    if unknown:
+        raise ConfigError(f"grid file {path}: unknown keys {', '.join(unknown)}; known: {', '.join(GRID_KEYS)}")
+    names = data.get("scenarios")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise ConfigError(f"grid file {path}: scenarios must be a non-empty list of names or .toml paths")
+    strategies = data.get("strategies")
+    if not isinstance(strategies, list) or not strategies or not all(isinstance(n, str) for n in strategies):
+        raise ConfigError(f"grid file {path}: strategies must be a non-empty list of rule names")
+    scenarios = []
+    for n in names:
+        where = str(path.parent / n) if n.endswith(".toml") else n
+        try:
+            scenarios.append(load_scenario(where))
+        except ConfigError as exc:
+            raise ConfigError(f"grid file {path}: {exc}") from None
+    if len({s.name for s in scenarios}) != len(scenarios):
+        raise ConfigError(f"grid file {path}: two scenarios share a name")
+    estimator = data.get("estimator", "graph")
+    if estimator not in ESTIMATORS:
+        raise ConfigError(f"grid file {path}: estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
+    guard = data.get("guard", True)
+    if not isinstance(guard, bool):
+        raise ConfigError(f"grid file {path}: guard must be true or false")
+    for key in ("runs", "steps", "seed", "candidates"):
+        v = data.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
+            raise ConfigError(f"grid file {path}: {key} must be an integer, got {v!r}")
+    try:
+        strategies = parse_strategies(",".join(strategies))
+        baseline = parse_strategies(data.get("baseline", REFERENCE))[0]
+    except ConfigError as exc:
+        raise ConfigError(f"grid file {path}: {exc}") from None
+    return Grid(tuple(scenarios), strategies, runs=data.get("runs", 40), steps=data.get("steps"),
+                seed=data.get("seed", 0), guard=guard, estimator=estimator, candidates=data.get("candidates", 360),
+                baseline=baseline)
+
+
+def _cell(summary: dict, name: str) -> dict:
+    """One cell: the strategy's paired ratio to the baseline at the last step, divergent runs, NEES."""
+    last = summary["checkpoints"][-1]
+    e = summary["strategies"][name]
+    p = e.get("paired", {}).get(last)
+    cell = {"median_error": e["median_error"][last], "divergent_runs": e["divergent_runs"], "nees": e["nees"],
+            "ratio": None, "ratio_ci": [None, None], "verdict": "baseline", "win_rate": None}
+    if p is not None:
+        cell.update(ratio=p["median_ratio"], ratio_ci=p["median_ratio_ci"], verdict=p["verdict"],
+                    win_rate=p["win_rate"])
+    gap = summary.get("oracle", {}).get("error", {}).get(name, {}).get(last)
+    if gap is not None:
+        cell["oracle_error_ratio"] = gap["median_ratio"]
+    return cell
+
+
+def grid_claims(table: dict, baseline: str) -> dict:
+    """Per scenario, the best uncertainty-aware rule (fewest divergent runs, then the smallest
+    ratio), whether it is significantly worse than the baseline, and whether it is >= 30 %
+    better wherever the oracle is (upper end of the ratio CI at or below 0.70)."""
+    out = {}
+    for scn, cells in table.items():
+        aware = {s: c for s, c in cells.items() if family(s) in AWARE_FAMILIES and c["ratio"] is not None}
+        if not aware:
+            continue
+        best = min(aware, key=lambda s: (aware[s]["divergent_runs"], aware[s]["ratio"]))
+        b = aware[best]
+        oracle = next((c for s, c in cells.items() if family(s) == "oracle" and c["ratio"] is not None), None)
+        entry = {"best": best, "ratio": b["ratio"], "ratio_ci": b["ratio_ci"], "verdict": b["verdict"],
+                 "not_worse": b["verdict"] != "higher"}
+        if oracle is not None:
+            oracle_30 = oracle["ratio_ci"][1] is not None and oracle["ratio_ci"][1] <= 0.70
+            best_30 = b["ratio_ci"][1] is not None and b["ratio_ci"][1] <= 0.70 and b["verdict"] == "lower"
+            entry.update(oracle_ratio=oracle["ratio"], oracle_30_percent=oracle_30,
+                         best_30_where_oracle_30=(best_30 if oracle_30 else None))
+        out[scn] = entry
+    return out
+
+
+def _f(v, nd=3):
+    return "–" if v is None else f"{v:.{nd}f}"
+
+
+def grid_markdown(result: dict, command: str) -> str:
+    """grid.md: one table (rows scenario, columns strategy) and the per-scenario claims."""
+    strategies, baseline = result["strategies"], result["baseline"]
+    lines = [f"# Criterion comparison grid — {len(result['table'])} scenarios x {len(strategies)} strategies", "",
+             f"Command: `{command}`", "",
+             (f"{result['runs']} runs per strategy and scenario, seed {result['seed']}, {result['estimator']} "
+              f"estimator, trap guard {'on' if result['guard'] else 'off'}; each scenario's full summary in its "
+              f"folder. Cell: the paired median per-run error ratio to {baseline} at the last step [bootstrap "
+              "95 % CI], **bold** when the verdict is significant (CI excludes 1 and Holm-adjusted Wilcoxon "
+              "p < 0.05; ↓ lower error, ↑ higher), then divergent runs and the NEES (2 = consistent)."), "",
+             "| scenario | " + " | ".join(strategies) + " |", "|---|" + "---|" * len(strategies)]
+    for scn, cells in result["table"].items():
+        row = []
+        for s in strategies:
+            c = cells[s]
+            if c["ratio"] is None:
+                txt = f"baseline, {_f(c['median_error'], 4)} m"
+            else:
+                txt = f"{_f(c['ratio'])} [{_f(c['ratio_ci'][0])}, {_f(c['ratio_ci'][1])}]"
+                if c["verdict"] != "not significant":
+                    txt = f"**{txt} {'↓' if c['verdict'] == 'lower' else '↑'}**"
+            row.append(f"{txt}; {c['divergent_runs']} div; NEES {_f(c['nees'], 2)}")
+        lines.append(f"| {scn} | " + " | ".join(row) + " |")
+    if result["claims"]:
+        lines += ["", "## Per scenario", "",
+                  "Best = the uncertainty-aware rule with the fewest divergent runs, then the smallest ratio.", ""]
+        for scn, c in result["claims"].items():
+            text = (f"- {scn}: best {c['best']}, ratio {_f(c['ratio'])} [{_f(c['ratio_ci'][0])}, "
+                    f"{_f(c['ratio_ci'][1])}] ({c['verdict']}); never significantly worse than {baseline}: "
+                    f"**{'holds' if c['not_worse'] else 'does not hold'}**")
+            if "oracle_ratio" in c:
+                text += f"; oracle ratio {_f(c['oracle_ratio'])}"
+                if c["best_30_where_oracle_30"] is None:
+                    text += " (the oracle is not 30 % better here)"
+                else:
+                    text += (f", the oracle is ≥ 30 % better and the best rule is too: "
+                             f"**{'holds' if c['best_30_where_oracle_30'] else 'does not hold'}**")
+            lines.append(text + ".")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def compare_grid(path: str | Path, *, out: str | Path = "out/grid", jobs: int = 1, progress: bool = False,
+                 figures: bool = True, command: str | None = None) -> tuple[dict, list[CompareResult]]:
+    """Run every scenario of the grid file ``path`` (one :func:`compare` each, in ``out/<scenario>``)
+    and write ``grid.md``, ``grid.json`` and (``figures``) ``grid.png`` to ``out``."""
+    grid = load_grid(path)
+    out = Path(out)
+    cmd = command or f"robustloc compare --grid {path} --out {out}"
+    results = []
+    for scn in grid.scenarios:
+        results.append(compare(scn, runs=grid.runs, steps=grid.steps, strategies=grid.strategies,
+                               estimator=grid.estimator, seed=grid.seed, jobs=jobs, out=out / scn.name,
+                               guard=grid.guard, candidates=grid.candidates, progress=progress, figures=figures,
+                               command=f"{cmd}  [scenario {scn.name}]", baseline=grid.baseline))
+    table = {r.summary["scenario"]: {s: _cell(r.summary, s) for s in grid.strategies} for r in results}
+    result = {"strategies": list(grid.strategies), "baseline": grid.baseline, "runs": grid.runs, "seed": grid.seed,
+              "estimator": grid.estimator, "guard": grid.guard,
+              "steps": {r.summary["scenario"]: r.summary["steps"] for r in results},
+              "table": table, "claims": grid_claims(table, grid.baseline)}
+    (out / "grid.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    (out / "grid.md").write_text(grid_markdown(result, cmd), encoding="utf-8")
+    if figures:
+        from robustloc.sim.plots import grid_figure, save_figure
+
+        save_figure(grid_figure(result, cmd), out / "grid.png")
+    return result, results
+
+
+__all__ = ["GRID_KEYS", "Grid", "compare_grid", "grid_claims", "grid_markdown", "load_grid"]
