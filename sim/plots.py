@@ -6,9 +6,10 @@ One map convention for every plan view, as a map: east (world y) to the right, n
 - ``trajectories.png`` (paper Fig. 1a): one panel per strategy, every run's path, the
   median-error run in black; every panel shows the source and the start;
 - ``error.png`` (paper Fig. 1b): source error against step, small multiples by family,
-  each panel with the baseline's median and inter-quartile band;
+  each panel with the baseline's median and inter-quartile band and the oracle's median;
 - ``paired.png``: the per-run error ratio to the baseline at each checkpoint (median with
   its paired bootstrap 95 % CI), filled where the difference is significant;
+- ``difference.png``: the same for the per-run error difference, m;
 - ``crlb.png``: the Cramér–Rao bound of the driven paths and RMSE / √tr CRLB.
 
 Each figure names the command that produced it and the date. matplotlib is imported only
@@ -169,7 +170,8 @@ def trajectories_figure(config, data, summary, command=None):
 
 
 def error_figure(config, data, summary, command=None):
-    """Paper Fig. 1b as small multiples: one panel per family, the baseline in each."""
+    """Paper Fig. 1b as small multiples: one panel per family, the baseline (median and IQR)
+    and the oracle's median (when run) in each."""
     plt = _pyplot()
     baseline = summary.get("baseline")
     steps = np.arange(1, config.steps + 1)
@@ -187,10 +189,14 @@ def error_figure(config, data, summary, command=None):
         return _finite_or_nan(med), _finite_or_nan(q1), _finite_or_nan(q3)
 
     base = band(data[baseline]["error"]) if baseline in data else None
+    oracles = [s for s in config.strategies if family(s) == "oracle"]
     for ax, f in zip(axes.flat, fams):
         if base is not None:
             ax.fill_between(steps, base[1], base[2], color="0.6", alpha=0.25, lw=0)
             ax.plot(steps, base[0], color="0.25", lw=1.4, label=f"{baseline} (baseline), IQR grey")
+        if f != "oracle":
+            for o in oracles:
+                ax.plot(steps, band(data[o]["error"])[0], color="black", ls="--", lw=1.1, label=f"{o} (knows x*)")
         members = [s for s in config.strategies if family(s) == f and s != baseline]
         last = summary["checkpoints"][-1]
         best = min(members, key=lambda s: summary["strategies"][s]["median_error"][last] or math.inf, default=None)
@@ -217,8 +223,12 @@ def error_figure(config, data, summary, command=None):
     return fig
 
 
-def paired_figure(config, summary, command=None):
-    """Median per-run error ratio to the baseline with its paired bootstrap 95 % CI, by checkpoint."""
+def paired_figure(config, summary, command=None, quantity: str = "ratio"):
+    """Median per-run error ratio (``quantity="ratio"``, log axis) or difference
+    (``"difference"``, m) to the baseline with its paired bootstrap 95 % CI, by checkpoint;
+    filled markers where the verdict is significant."""
+    if quantity == "difference":
+        return _difference_figure(config, summary, command)
     plt = _pyplot()
     baseline = summary.get("baseline")
     per = summary["strategies"]
@@ -264,6 +274,47 @@ def paired_figure(config, summary, command=None):
     ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
     ax.set_title(f"Per-run error ratio to {baseline}: median and 95 % paired bootstrap CI\nfilled = significant "
                  f"(CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
+                 fontsize=9)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    stamp(fig, command)
+    return fig
+
+
+def _difference_figure(config, summary, command=None):
+    plt = _pyplot()
+    baseline = summary.get("baseline")
+    per = summary["strategies"]
+    names = [s for s in config.strategies if per[s].get("paired")]
+    cps = summary["checkpoints"]
+    fig, ax = plt.subplots(figsize=(8.0, 0.42 * max(len(names), 1) + 1.9))
+    if not names:
+        ax.text(0.5, 0.5, f"no paired comparison (baseline {baseline} not run)", ha="center", transform=ax.transAxes)
+    offsets = np.linspace(-0.25, 0.25, len(cps))
+    # a symmetric-log axis (linear within 0.1 % of the initial range): differences of a few mm
+    # and of a metre (a rule far off) on one axis
+    lin = 1e-3 * float(summary.get("initial_range", 1.0))
+    for j, cp in enumerate(cps):
+        for i, s in enumerate(names):
+            p = per[s]["paired"][cp]
+            lo, hi = p["median_difference_ci"]
+            m = p["median_difference"]
+            if m is None or lo is None or hi is None:
+                continue
+            c = f"C{j}"
+            y = i + offsets[j]
+            ax.plot([lo, hi], [y, y], color=c, lw=1.4)
+            ax.plot(m, y, marker=("o", "s", "D")[j % 3], color=c, mfc=c if p["verdict"] != "not significant" else "white",
+                    ms=6, ls="none", label=f"step {cp}" if i == 0 else None)
+    ax.axvline(0.0, color="black", lw=0.9)
+    ax.set_xscale("symlog", linthresh=lin)
+    ax.set_yticks(range(len(names)), names, fontsize=8.5)
+    ax.invert_yaxis()
+    ax.set_xlabel(f"median of the per-run difference e(strategy) − e({baseline}), m  (< 0: smaller error; "
+                  f"linear within ±{lin:.2g} m)", fontsize=8.5)
+    ax.grid(axis="x", which="both", alpha=0.3)
+    ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
+    ax.set_title(f"Per-run error difference to {baseline}, m: median and 95 % paired bootstrap CI\nfilled = significant "
+                 f"(ratio CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     stamp(fig, command)
@@ -354,12 +405,14 @@ def save_figure(fig, path: Path) -> Path:
 
 
 def write_figures(out: Path, config, data, summary, command: str | None = None) -> tuple[Path, ...]:
-    """Write trajectories.png, error.png, paired.png and crlb.png into ``out``; returns their paths.
+    """Write trajectories.png, error.png, paired.png, difference.png and crlb.png into ``out``;
+    returns their paths.
 
     ``data``: strategy -> column -> (runs, steps) array (:func:`robustloc.sim.report.arrays`)."""
     figures = (("trajectories.png", trajectories_figure(config, data, summary, command)),
                ("error.png", error_figure(config, data, summary, command)),
                ("paired.png", paired_figure(config, summary, command)),
+               ("difference.png", paired_figure(config, summary, command, "difference")),
                ("crlb.png", crlb_figure(config, data, summary, command)))
     return tuple(save_figure(fig, Path(out) / name) for name, fig in figures)
 

@@ -42,7 +42,7 @@ def test_harness_three_runs_ten_steps_writes_every_output(small_run):
         if r["step"] == "10":
             err = math.hypot(float(r["est_x"]) - float(r["true_x"]), float(r["est_y"]) - float(r["true_y"]))
             assert float(r["error"]) == pytest.approx(err, rel=1e-8)
-    for name in ("trajectories.png", "error.png", "paired.png", "crlb.png"):
+    for name in ("trajectories.png", "error.png", "paired.png", "difference.png", "crlb.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     md = (out / "summary.md").read_text()
