@@ -82,7 +82,7 @@ RULES: tuple[str, ...] = (
 )
 FALLBACK = "identification-d"
 #: rules that need the truth (sim.oracle): only ``robustloc compare`` runs them
-COMPARE_ONLY_RULES = ("oracle-d",)
+COMPARE_ONLY_RULES = ("oracle-d", "oracle-final-d")
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ from robustloc.errors import RobustlocError
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
 from robustloc.graphs.models import azimuth_gradient, wrap_angle
 from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
-from robustloc.sim.oracle import info_bound, is_oracle, oracle_heading
+from robustloc.sim.oracle import info_bound, is_oracle, oracle_heading, oracle_horizon
 from robustloc.sim.scenarios import Scenario
 from robustloc.sim.sensors import Goniometer, noise_streams
 
@@ -162,7 +162,7 @@ def simulate_run(spec: RunSpec) -> RunResult:
     for k in range(1, spec.steps + 1):
         if oracle:
             dec = oracle_heading(crlb.info, src, u_true, step=step, bearing_std=scn.bearing_std,
-                                 initial_range=initial_range, horizon=spec.steps - k + 1, candidates=spec.candidates)
+                                 initial_range=initial_range, horizon=oracle_horizon(spec.strategy, spec.steps - k + 1), candidates=spec.candidates)
         elif not crash:
             know = knowledge_from_estimator(est, snap, 1, rule, step=step, motion=motion, bearing_std=scn.bearing_std,
                                             model_sigma=scn.model_sigma, reference_range=initial_range)

@@ -1,9 +1,15 @@
 """The offline oracle: a rule that knows the true source (compare-only).
 
-``oracle-d`` plans the comparison's own horizon: at step k of an N-step run it scores a
-straight leg of the H = N - k + 1 bearings still to come (receding: one step is taken, then
-it plans again), so every plan aims at the information *at the step the comparison
-evaluates*. It plans with the *information at the truth*: the Fisher information of the
+Two oracles, each receding (one step is taken, then it plans again) over straight legs:
+
+- ``oracle-d`` scores the same horizon as the look-ahead rules (LOOKAHEAD_HORIZON bearings):
+  the look-ahead's planner with the truth in place of the estimate, so its gap to a rule is
+  what knowing x* is worth to that planner;
+- ``oracle-final-d`` scores the steps left to the end of the run (at step k of N, the
+  N - k + 1 bearings still to come), so every plan aims at the information at the step the
+  comparison evaluates.
+
+Both plan with the *information at the truth*: the Fisher information of the
 bearings taken so far, evaluated at the true source x* and the true robot positions, plus
 that of the candidate leg from the true current position,
 
@@ -21,10 +27,11 @@ weak prior making a one-bearing J invertible (the prior of
 What it bounds: the *known-position* Fisher information of the driven path, ``det J`` after
 the last bearing (runs.csv ``info_bound`` = det(J)^(-1/4), m; ``crlb`` = sqrt(tr J^-1)).
 Straight legs replanned every step are not a global optimum over all paths, so "no rule
-beats it" is a measured claim (``tests/test_oracle.py``), not a theorem. It is not a bound
-on the estimator's error. Since a bearing's information grows as 1 / rho^2, the
-known-position optimum drives onto the source: what the oracle shows is how far a rule is
-from a robot that goes where the source is.
+beats it" is a measured claim (``tests/test_oracle.py``), not a theorem, and neither is a
+bound on the estimator's error. A bearing's known-position information grows as 1 / rho^2,
+so over a long enough horizon the optimum drives onto the source: ``oracle-final-d`` does,
+and shows how far a rule is from a robot that goes where the source is (its estimate then
+limited by the odometry, not by the bearings).
 
 The oracle needs the truth, so the service, the demo and the config API refuse its name
 (``graphs.policy.canonical_rule_name``); only ``robustloc compare`` runs it.
@@ -42,6 +49,8 @@ from robustloc.graphs.policy import COMPARE_ONLY_RULES, LOOKAHEAD_HORIZON, Decis
 
 #: the oracle strategies (compare-only), by name
 ORACLES: tuple[str, ...] = COMPARE_ONLY_RULES
+#: oracle -> horizon: "lookahead" (LOOKAHEAD_HORIZON bearings) or "final" (the steps left in the run)
+ORACLE_HORIZONS = {"oracle-d": "lookahead", "oracle-final-d": "final"}
 #: the weak prior of the oracle's information, in units of the initial range (as the expected
 #: family's MAX_RANGE_FACTOR prior)
 PRIOR_RANGE_FACTOR = 10.0
@@ -49,6 +58,11 @@ PRIOR_RANGE_FACTOR = 10.0
 
 def is_oracle(name: str) -> bool:
     return name in ORACLES
+
+
+def oracle_horizon(name: str, steps_left: int) -> int:
+    """Bearings of the leg ``name`` scores when ``steps_left`` steps (this one included) remain."""
+    return LOOKAHEAD_HORIZON if ORACLE_HORIZONS[name] == "lookahead" else max(1, int(steps_left))
 
 
 def info_bound(info) -> float:
@@ -81,4 +95,4 @@ def oracle_heading(info, source, current, *, step: float, bearing_std: float, in
     return Decision(float(res.heading), float(res.score), res.criterion.key, "oracle")
 
 
-__all__ = ["ORACLES", "info_bound", "is_oracle", "oracle_heading"]
+__all__ = ["ORACLES", "ORACLE_HORIZONS", "info_bound", "is_oracle", "oracle_heading", "oracle_horizon"]

@@ -168,12 +168,10 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     }
     if baseline != REFERENCE and REFERENCE in data:
         summary["paired_identification_d"] = paired_block(data, config.strategies, REFERENCE, cps[-1:], rng)
-    oracles = [s for s in config.strategies if family(s) == "oracle"]
-    if oracles:
-        summary["oracle"] = {"name": oracles[0],
-                             "info_bound": paired_block(data, config.strategies, oracles[0], cps[-1:], rng,
-                                                        "info_bound"),
-                             "error": paired_block(data, config.strategies, oracles[0], cps[-1:], rng)}
+    others = [s for s in config.strategies if family(s) != "oracle"]
+    summary["oracles"] = {o: {"info_bound": paired_block(data, others + [o], o, cps[-1:], rng, "info_bound"),
+                              "error": paired_block(data, others + [o], o, cps[-1:], rng)}
+                          for o in config.strategies if family(o) == "oracle"}
     summary["claims"] = claims(summary)
     return summary
 
@@ -404,20 +402,31 @@ def markdown(summary: dict, command: str) -> str:
     return "\n".join(lines)
 
 
+#: what each oracle's leg covers, for summary.md
+_ORACLE_TEXT = {"lookahead": "over the look-ahead rules' horizon (20 bearings, receding)",
+                "final": "over the steps left to the last step (receding)"}
+
+
 def oracle_markdown(summary: dict) -> list[str]:
-    """summary.md's section on the gap to the oracle (lines), [] when no oracle was run."""
-    o = summary.get("oracle")
-    if not o:
-        return []
-    name, last = o["name"], summary["checkpoints"][-1]
+    """summary.md's sections on the gap to each oracle (lines), [] when none was run."""
+    from robustloc.sim.oracle import ORACLE_HORIZONS
+
+    lines: list[str] = []
+    last = summary["checkpoints"][-1]
+    for name, o in summary.get("oracles", {}).items():
+        lines += _oracle_section(name, o, last, _ORACLE_TEXT[ORACLE_HORIZONS[name]])
+    return lines
+
+
+def _oracle_section(name: str, o: dict, last: str, horizon: str) -> list[str]:
     beaten = [s for s, b in o["info_bound"].items() if b[last]["verdict"] == "lower"]
     lines = ["", f"## Gap to the oracle ({name})", "",
-             (f"{name} knows the true source and plans, over the steps left to step {last}, the known-position "
+             (f"{name} knows the true source and plans, {horizon}, the known-position "
               "Fisher information at the truth (D-optimality: it maximises det J, J = Σ g gᵀ/σ_m² over the true "
               "positions). Info bound = det(J)^(-1/4) of the driven path at the last step, m (the geometric "
               "mean of the CRLB's semi-axes): the quantity the oracle optimises. Ratio = the paired median of the "
               f"per-run ratio strategy / {name}, with its bootstrap 95 % CI and verdict as above (Holm over the "
-              "strategies); > 1: the oracle did better. The error ratio is reported beside it, but the oracle is "
+              "strategies that are not oracles); > 1: the oracle did better. The error ratio is reported beside it, but the oracle is "
               "a bound on the information, not on an estimator's error."), "",
              f"| strategy | info bound ratio @{last} [CI] | verdict | error ratio @{last} [CI] | verdict |",
              "|---|---|---|---|---|"]
