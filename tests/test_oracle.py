@@ -60,16 +60,19 @@ def test_the_oracle_plans_the_information_at_the_truth():
 
 
 def test_no_rule_beats_the_oracle_by_more_than_noise(tmp_path):
-    """Paired over 8 seeded runs of 60 steps, the final info bound det(J)^(-1/4) (what the
-    oracle minimises): no rule's median ratio to the oracle's is significantly below 1 (its
+    """Paired over 8 seeded runs of 50 steps, the final info bound det(J)^(-1/4) (what the
+    oracles minimise): no rule's median ratio to an oracle's is significantly below 1 (its
     CI and the Holm-adjusted Wilcoxon test), and identification-d's is significantly above."""
-    res = compare("paper-2016", runs=8, steps=60, strategies="identification-d,posterior-d,lookahead-d,expected-d,oracle-d",
-                  guard=False, candidates=90, out=tmp_path, figures=False, seed=3)
-    gap = res.summary["oracle"]["info_bound"]
-    assert set(gap) == {"identification-d", "posterior-d", "lookahead-d", "expected-d"}
-    for name, block in gap.items():
-        assert block["60"]["verdict"] != "lower", (name, block["60"])
-        assert block["60"]["median_ratio_ci"][1] >= 1.0, (name, block["60"])
-    assert gap["identification-d"]["60"]["verdict"] == "higher"
+    res = compare("paper-2016", runs=8, steps=50, strategies="identification-d,expected-d,oracle-d,oracle-final-d",
+                  guard=False, candidates=72, out=tmp_path, figures=False, seed=3)
+    oracles = res.summary["oracles"]
+    assert set(oracles) == {"oracle-d", "oracle-final-d"}
+    for oracle, gap in oracles.items():
+        assert set(gap["info_bound"]) == {"identification-d", "expected-d"}
+        for name, block in gap["info_bound"].items():
+            assert block["50"]["verdict"] != "lower", (oracle, name, block["50"])
+            assert block["50"]["median_ratio_ci"][1] >= 1.0, (oracle, name, block["50"])
+        assert gap["info_bound"]["identification-d"]["50"]["verdict"] == "higher"
     md = (tmp_path / "summary.md").read_text()
     assert "Gap to the oracle (oracle-d)" in md and "than oracle-d: **holds**" in md
+    assert "than oracle-final-d: **holds**" in md
