@@ -111,9 +111,10 @@ def _cell(summary: dict, name: str) -> dict:
     if p is not None:
         cell.update(ratio=p["median_ratio"], ratio_ci=p["median_ratio_ci"], verdict=p["verdict"],
                     win_rate=p["win_rate"])
-    gap = summary.get("oracle", {}).get("error", {}).get(name, {}).get(last)
-    if gap is not None:
-        cell["oracle_error_ratio"] = gap["median_ratio"]
+    for oracle, gaps in summary.get("oracles", {}).items():
+        gap = gaps["error"].get(name, {}).get(last)
+        if gap is not None:
+            cell.setdefault("error_ratio_to_oracle", {})[oracle] = gap["median_ratio"]
     return cell
 
 
@@ -128,13 +129,16 @@ def grid_claims(table: dict, baseline: str) -> dict:
             continue
         best = min(aware, key=lambda s: (aware[s]["divergent_runs"], aware[s]["ratio"]))
         b = aware[best]
-        oracle = next((c for s, c in cells.items() if family(s) == "oracle" and c["ratio"] is not None), None)
+        oracles = [s for s, c in cells.items() if family(s) == "oracle" and c["ratio"] is not None]
+        # the oracle of the rules' own horizon when it ran, else the first one
+        oracle = cells[min(oracles, key=lambda s: s != "oracle-d")] if oracles else None
         entry = {"best": best, "ratio": b["ratio"], "ratio_ci": b["ratio_ci"], "verdict": b["verdict"],
                  "not_worse": b["verdict"] != "higher"}
         if oracle is not None:
             oracle_30 = oracle["ratio_ci"][1] is not None and oracle["ratio_ci"][1] <= 0.70
             best_30 = b["ratio_ci"][1] is not None and b["ratio_ci"][1] <= 0.70 and b["verdict"] == "lower"
-            entry.update(oracle_ratio=oracle["ratio"], oracle_30_percent=oracle_30,
+            entry.update(oracle=min(oracles, key=lambda s: s != "oracle-d"), oracle_ratio=oracle["ratio"],
+                         oracle_30_percent=oracle_30,
                          best_30_where_oracle_30=(best_30 if oracle_30 else None))
         out[scn] = entry
     return out
@@ -175,7 +179,7 @@ def grid_markdown(result: dict, command: str) -> str:
                     f"{_f(c['ratio_ci'][1])}] ({c['verdict']}); never significantly worse than {baseline}: "
                     f"**{'holds' if c['not_worse'] else 'does not hold'}**")
             if "oracle_ratio" in c:
-                text += f"; oracle ratio {_f(c['oracle_ratio'])}"
+                text += f"; {c['oracle']} ratio {_f(c['oracle_ratio'])}"
                 if c["best_30_where_oracle_30"] is None:
                     text += " (the oracle is not 30 % better here)"
                 else:
