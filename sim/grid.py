@@ -181,7 +181,7 @@ def grid_markdown(result: dict, command: str) -> str:
             if "oracle_ratio" in c:
                 text += f"; {c['oracle']} ratio {_f(c['oracle_ratio'])}"
                 if c["best_30_where_oracle_30"] is None:
-                    text += " (the oracle is not 30 % better here)"
+                    text += " (the oracle is not shown ≥ 30 % better here: its ratio CI reaches above 0.70)"
                 else:
                     text += (f", the oracle is ≥ 30 % better and the best rule is too: "
                              f"**{'holds' if c['best_30_where_oracle_30'] else 'does not hold'}**")
