@@ -164,7 +164,7 @@ def trajectories_figure(config, data, summary, command=None):
         map_axes(ax, xlabel=False)
     axes.flat[0].legend(fontsize=7, loc="best")
     fig.suptitle(f"Robot paths, map view (paper Fig. 1a) — {_title(config)}", fontsize=11)
-    fig.tight_layout(rect=(0, 0.02, 1, 0.975))
+    fig.tight_layout(rect=(0, 0.035, 1, 0.975))
     stamp(fig, command)
     return fig
 
@@ -195,8 +195,8 @@ def error_figure(config, data, summary, command=None):
             ax.fill_between(steps, base[1], base[2], color="0.6", alpha=0.25, lw=0)
             ax.plot(steps, base[0], color="0.25", lw=1.4, label=f"{baseline} (baseline), IQR grey")
         if f != "oracle":
-            for o in oracles:
-                ax.plot(steps, band(data[o]["error"])[0], color="black", ls="--", lw=1.1, label=f"{o} (knows x*)")
+            for o, ls in zip(oracles, ("--", ":", "-.")):
+                ax.plot(steps, band(data[o]["error"])[0], color="black", ls=ls, lw=1.2, label=f"{o} (knows x*)")
         members = [s for s in config.strategies if family(s) == f and s != baseline]
         last = summary["checkpoints"][-1]
         best = min(members, key=lambda s: summary["strategies"][s]["median_error"][last] or math.inf, default=None)
