@@ -20,7 +20,7 @@ import sys
 
 import numpy as np
 
-import robustloc.graphs.policy as policy
+from robustloc.graphs import policy
 from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.stats import paired_comparison

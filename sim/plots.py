@@ -417,5 +417,17 @@ def write_figures(out: Path, config, data, summary, command: str | None = None) 
     return tuple(save_figure(fig, Path(out) / name) for name, fig in figures)
 
 
-__all__ = ["colours", "crlb_figure", "error_figure", "grid_figure", "save_figure", "map_axes", "map_limits", "map_xy", "paired_figure",
-           "stamp", "trajectories_figure", "write_figures"]
+__all__ = [
+    "colours",
+    "crlb_figure",
+    "error_figure",
+    "grid_figure",
+    "map_axes",
+    "map_limits",
+    "map_xy",
+    "paired_figure",
+    "save_figure",
+    "stamp",
+    "trajectories_figure",
+    "write_figures",
+]

@@ -117,7 +117,7 @@ class Case:
 
     @property
     def n(self) -> int:
-        return self.steps if self.steps is not None else int(round(120 * math.sqrt(self.distance)))
+        return self.steps if self.steps is not None else round(120 * math.sqrt(self.distance))
 
     @cached_property
     def scenario(self) -> Scenario:

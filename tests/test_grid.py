@@ -34,7 +34,7 @@ def test_a_case_of_the_estimator_grid_is_a_scenario_of_the_comparison():
 
 def test_tiny_grid_writes_one_table_and_one_figure(tmp_path):
     (tmp_path / "g.toml").write_text(TINY)
-    result, runs = compare_grid(tmp_path / "g.toml", out=tmp_path / "out")
+    _, runs = compare_grid(tmp_path / "g.toml", out=tmp_path / "out")
     assert [r.summary["scenario"] for r in runs] == ["paper-2016", "student-t"]
     table = json.loads((tmp_path / "out" / "grid.json").read_text())["table"]
     assert list(table) == ["paper-2016", "student-t"]
