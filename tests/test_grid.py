@@ -69,3 +69,10 @@ def test_a_bad_grid_file_is_one_line_and_writes_nothing(tmp_path, capsys, text, 
 def test_a_missing_grid_file_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError, match="grid file not found"):
         load_grid(tmp_path / "none.toml")
+
+
+def test_the_example_grid_file_loads():
+    from pathlib import Path
+
+    grid = load_grid(Path(__file__).resolve().parents[1] / "examples" / "grid.toml")
+    assert "far-source" in [s.name for s in grid.scenarios] and "oracle-d" in grid.strategies
