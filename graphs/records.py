@@ -10,6 +10,7 @@ build on.
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass, field
 
@@ -176,11 +177,44 @@ class BearingLog:
         return (self._record(r) for r in self.array)
 
 
+class StepLog:
+    """Every odometry step of a vehicle as rows (dx, dy, heading): 24 bytes a step in one
+    growable array instead of a tuple of an ndarray and a float (about 200 bytes).
+    Indexing gives ``(displacement (2,), heading)``, a slice a list of them, as before."""
+
+    def __init__(self) -> None:
+        self._rows: Rows | None = None
+
+    def append(self, d: np.ndarray, heading: float) -> None:
+        row = (d[0], d[1], heading)
+        if self._rows is None:
+            self._rows = Rows(np.array(row, dtype=float))
+        else:
+            self._rows.append(row)
+
+    @property
+    def array(self) -> np.ndarray:
+        """(N, 3) rows: displacement x, y (m, world), heading after the step (rad)."""
+        return self._rows.array if self._rows is not None else np.zeros((0, 3))
+
+    def __len__(self) -> int:
+        return 0 if self._rows is None else len(self._rows)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [(r[:2].copy(), float(r[2])) for r in self.array[k]]
+        r = self.array[k]
+        return r[:2].copy(), float(r[2])
+
+    def __iter__(self):
+        return ((r[:2].copy(), float(r[2])) for r in self.array)
+
+
 class VehicleTrack:
     def __init__(self, start: np.ndarray) -> None:
         self.start = np.array(start, dtype=float)   # the pose given to add_vehicle
         self.poses = Rows(start)       # latest estimate of each pose (x, y, theta)
-        self.steps: list[tuple[np.ndarray, float]] = []  # (displacement, heading) per step
+        self.steps = StepLog()         # (displacement, heading) per step
 
     @property
     def last(self) -> int:
@@ -195,7 +229,9 @@ class EstimatorBase:
         self.tracks: dict[int, VehicleTrack] = {}
         self.bearings = BearingLog()
         self.step = 0
-        self._update_marks: list[int] = []     # number of bearings at each update()
+        # number of bearings at each of the last lag + 1 updates (all bearing_arrays needs;
+        # the journal holds every update)
+        self._update_marks: collections.deque = collections.deque(maxlen=self.config.lag + 1)
         self._ba_pos: np.ndarray | None = None  # bearing_arrays cache
         self._ba_m: np.ndarray | None = None
         self._ba_n = 0
@@ -233,7 +269,7 @@ class EstimatorBase:
         if r < 1e-9:
             raise InputError(f"zero-length step for vehicle {vehicle}: {r:.3g} m")
         h = math.atan2(d[1], d[0]) if heading is None else check_angle(heading, "heading")
-        tr.steps.append((d, h))
+        tr.steps.append(d, h)
         prev = tr.poses[-1]
         tr.poses.append(np.r_[prev[:2] + d, h])
         self._on_odometry(vehicle, tr.last, d, h)

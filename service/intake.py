@@ -14,7 +14,6 @@ by the next :meth:`ServiceCore.flush`.
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
 import math
 
@@ -172,10 +171,10 @@ class BearingIntake:
         v = vs.vehicle
         if b.time < vs.pose_times[-1] - 1e-9:
             # late but within the window: the pose at its time
-            k = max(bisect.bisect_right(vs.pose_times, b.time + 1e-9) - 1, 0)
+            k = vs.pose_at(b.time)
         else:
-            belief = vs.belief_at(b.time) or vs.pose_belief[-1]
-            last = vs.pose_belief[-1]
+            belief = vs.belief_at(b.time) or vs.belief
+            last = vs.belief
             d = (belief[0] - last[0], belief[1] - last[1])
             # below 0.1 % of a step the vehicle has not moved: a sub-micron odometry factor
             # makes the graph indeterminate (GTSAM), so the bearing joins the last pose
@@ -183,8 +182,7 @@ class BearingIntake:
                 ev = {"vehicle": v, "displacement": list(d), "heading": math.atan2(d[1], d[0]), "time": b.time,
                       "belief": list(belief)}
                 self._staged.append(("odometry", v, ev))
-                vs.pose_times.append(b.time)
-                vs.pose_belief.append(tuple(belief))
+                vs.add_pose(b.time, belief)
             k = len(vs.pose_times) - 1
         completes = (vs.phase == Phase.AWAITING_BEARING and vs.arrival_time is not None
                      and b.time >= vs.arrival_time - 1e-6)
@@ -202,4 +200,4 @@ class BearingIntake:
         self.journal.append("vehicle", ev, vehicle=vs.vehicle)
         apply_event(self.est, ("vehicle", ev))
         vs.registered = True
-        vs.pose_times, vs.pose_belief = [t], [(x, y)]
+        vs.start_poses(t, (x, y))

@@ -143,10 +143,9 @@ class Recovery:
                 continue
             if ev.kind == "vehicle":
                 vs.registered = True
-                vs.pose_times, vs.pose_belief = [p["time"]], [tuple(p["start"][:2])]
+                vs.start_poses(p["time"], p["start"][:2])
             elif ev.kind == "odometry":
-                vs.pose_times.append(p["time"])
-                vs.pose_belief.append(tuple(p["belief"]))
+                vs.add_pose(p["time"], p["belief"])
             elif ev.kind == "bearing":
                 vs.bearings_used += 1
                 vs.last_bearing_time = max(vs.last_bearing_time, p["time"])

@@ -56,6 +56,7 @@ from robustloc.bridges.autopilot import (
     StatusText,
     SystemTime,
 )
+from robustloc.graphs.archive import Rows
 
 log = logging.getLogger(__name__)
 
@@ -125,8 +126,9 @@ class VehicleState:
     telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
     yaw: float = 0.0
     registered: bool = False
-    pose_times: list = field(default_factory=list)   # vehicle clock s of each pose
-    pose_belief: list = field(default_factory=list)  # believed (x, y) of each pose
+    pose_times: Rows | None = None   # vehicle clock s of each pose (8 bytes a pose)
+    belief: tuple[float, float] | None = None   # believed (x, y) of the latest pose (the journal's
+    #   odometry events hold every earlier one)
     target: tuple[float, float] | None = None
     heading: float | None = None
     target_wall: float = 0.0
@@ -152,6 +154,19 @@ class VehicleState:
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
+
+    def start_poses(self, t: float, belief) -> None:
+        """The first pose: at vehicle time ``t`` s, believed at ``belief`` (x, y)."""
+        self.pose_times, self.belief = Rows(np.array(float(t))), (float(belief[0]), float(belief[1]))
+
+    def add_pose(self, t: float, belief) -> None:
+        """A new pose (an odometry step) at vehicle time ``t`` s, believed at ``belief``."""
+        self.pose_times.append(float(t))
+        self.belief = (float(belief[0]), float(belief[1]))
+
+    def pose_at(self, t: float) -> int:
+        """Index of the newest pose at or before vehicle time ``t`` (1 ns; 0 before the first)."""
+        return max(int(np.searchsorted(self.pose_times.array, t + 1e-9, side="right")) - 1, 0)
 
     def remember(self, key: tuple, azimuth: float, t: float, window: float) -> None:
         """Record an accepted bearing's key ``(sensor, seq, time)`` and azimuth for the
@@ -179,7 +194,7 @@ class VehicleState:
     def newest_time(self) -> float:
         """Vehicle clock s of the newest sample known: live telemetry, else (just after a
         restart of ours) the newest journaled pose."""
-        return self.telemetry_time if self.telemetry else self.pose_times[-1] if self.pose_times else -math.inf
+        return self.telemetry_time if self.telemetry else float(self.pose_times[-1]) if self.pose_times else -math.inf
 
     def belief_at(self, t: float) -> tuple[float, float] | None:
         """Believed (x, y) at vehicle time t: the newest telemetry sample at or before t
@@ -199,7 +214,7 @@ class VehicleState:
             "heartbeat_age": None if self.hb_wall is None else round(now - self.hb_wall, 3),
             "steps": self.steps, "target": self.target, "heading": self.heading,
             "position": list(self.telemetry[-1][1:]) if self.telemetry else None,
-            "poses": len(self.pose_times),
+            "poses": len(self.pose_times) if self.pose_times is not None else 0,
         }
 
 
