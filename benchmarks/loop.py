@@ -1,6 +1,6 @@
 """Closed-loop latency: bearing published -> next SET_POSITION_TARGET_LOCAL_NED on mavlink/in.
 
-    python benchmarks/loop.py [--steps 1000] [--rate 20] [--warmup 120] [--lag N]
+    python benchmarks/loop.py [--steps 1000] [--rate 20] [--warmup 120] [--lag N] [--no-hog]
 
 The service runs as its own process (``robustloc serve``, listening on a free loopback
 port); a minimal MAVLink vehicle in this process (connected over ``tcp/127.0.0.1``)
@@ -24,7 +24,10 @@ service adds beyond the transport and its computation (hand-offs, decoding, the 
 the journal write not hidden behind the computation, packing and publishing);
 ``overhead_p50_ms`` is its median over the timed steps, and ``overhead_of_p50s_ms`` the
 difference of the three medians (the figure earlier versions of this script printed,
-with the ping run after the loop).
+with the ping run after the loop). Then (unless ``--no-hog``) the same run again beside
+one CPU-hog process (a pure-Python busy loop, one of the machine's CPUs' worth):
+``overhead_p50_ms_loaded`` and ``ping_p50_ms_loaded``, with the ratios of both runs'
+overhead to their ping (``overhead_vs_ping``, ``overhead_vs_ping_loaded``).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import queue
 import signal
@@ -222,8 +226,17 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=20.0)
     ap.add_argument("--warmup", type=int, default=120)
     ap.add_argument("--lag", type=int, default=None, help="the service's fixed-lag window (default: its own)")
+    ap.add_argument("--no-hog", action="store_true", help="skip the second run beside a CPU hog")
     args = ap.parse_args()
     r = run(args.steps, args.rate, args.warmup, args.lag)
+    loaded = None
+    if not args.no_hog:
+        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        try:
+            loaded = run(args.steps, args.rate, args.warmup, args.lag)
+        finally:
+            hog.kill()
+            hog.wait()
     p = r["p"]
     print(f"machine: {platform.machine()} python {platform.python_version()}; {args.steps} steps at "
           f"{args.rate:g} Hz after {args.warmup} warm-up steps, a ping half a period after each; "
@@ -263,6 +276,19 @@ def main() -> None:
     of_p50s = p(r["lat"], 50) - p(r["ping"], 50) - p(r["comp"], 50)
     print(f"overhead beyond ping + update + plan at p50: {overhead:.3f} ms "
           f"(difference of the medians: {of_p50s:.3f} ms)")
+    hogged = {}
+    if loaded is not None:
+        lo_over, lo_ping = p(loaded["overhead"], 50), p(loaded["ping"], 50)
+        print(f"beside one CPU hog: loop p50 {p(loaded['lat'], 50):.3f} ms, ping p50 {lo_ping:.3f} ms, "
+              f"update + plan p50 {p(loaded['comp'], 50):.3f} ms, overhead p50 {lo_over:.3f} ms "
+              f"(x{lo_over / lo_ping:.2f} the ping; quiet run x{overhead / p(r['ping'], 50):.2f})")
+        hogged = {"overhead_p50_ms_loaded": round(lo_over, 3), "ping_p50_ms_loaded": round(lo_ping, 3),
+                  "loop_p50_ms_loaded": round(p(loaded["lat"], 50), 3),
+                  "overhead_vs_ping_loaded": round(lo_over / lo_ping, 3),
+                  "overhead_parts_p50_ms_loaded": {
+                      "input -> worker": round(p(loaded["ingest_ms"], 50), 3),
+                      "target packed + handed to Zenoh": round(p(loaded["service_ms"] - loaded["ingest_ms"]
+                                                                   - loaded["flush_ms"], 50), 3)}}
     print(json.dumps({"loop_p50_ms": round(p(r["lat"], 50), 3), "loop_p99_ms": round(p(r["lat"], 99), 3),
                       "loop_max_ms": round(float(r["lat"].max()), 3), "ping_p50_ms": round(p(r["ping"], 50), 3),
                       "overhead_p50_ms": round(overhead, 3), "overhead_of_p50s_ms": round(of_p50s, 3),
@@ -271,7 +297,9 @@ def main() -> None:
                       "service_p50_ms": round(p(r["service_ms"], 50), 3), "ingest_p50_ms": round(p(r["ingest_ms"], 50), 3),
                       "flush_minus_compute_p50_ms": round(p(r["flush_ms"] - r["compute_ms"], 50), 3),
                       "overhead_parts_p50_ms": {k: round(p(v, 50), 3) for k, v in parts.items()},
-                      "loop_p50_by_graph_ms": by_graph, "steps": args.steps, "rate_hz": args.rate}))
+                      "loop_p50_by_graph_ms": by_graph, "overhead_vs_ping": round(overhead / p(r["ping"], 50), 3),
+                      **hogged, "load_avg": [round(x, 2) for x in os.getloadavg()],
+                      "steps": args.steps, "rate_hz": args.rate}))
 
 
 if __name__ == "__main__":
