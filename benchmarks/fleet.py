@@ -57,7 +57,7 @@ BOUND = math.radians(10.0)
 
 def vehicles_process(endpoint: str, n: int, seconds: float, rate: float) -> None:
     """The vehicles (see the module docstring); on "go" from stdin, ``seconds`` of
-    bearings; prints one JSON line {"published": [[vehicle, time, wall], ...]}."""
+    bearings; prints one JSON line {"published": [[vehicle, seq, wall], ...]}."""
     b = open_session(ZenohSettings(connect=(endpoint,)))
     vehicles = list(range(1, n + 1))
     pos = {v: [0.2 * (v - 1), -0.5] for v in vehicles}
@@ -105,7 +105,7 @@ def vehicles_process(endpoint: str, n: int, seconds: float, rate: float) -> None
         m = wrap_angle(azimuth(SOURCE, [x, y]) + rng.uniform(-BOUND, BOUND))
         payload = Bearing(vehicle=v, time=t_ms / 1000.0, azimuth=m, frame="world", sigma=BOUND / math.sqrt(3),
                           seq=k).to_bytes()
-        published.append((v, t_ms / 1000.0, time.time()))
+        published.append((v, k, time.time()))
         pubs[v].put(payload)
     print(json.dumps({"published": published}), flush=True)
     sys.stdin.read()   # until the service has drained and closes our stdin
@@ -169,9 +169,9 @@ def phase(n: int, seconds: float, rate: float) -> dict:
             est_sub.undeclare()
     a.close()
     with Journal(journal) as j:
-        rows = {(e.vehicle, e.payload["time"]): e.wall for e in j.events(("bearing",))}
-    lat = np.array([1e3 * (rows[(v, t)] - w) for v, t, w in published if (v, t) in rows])
-    lost = sum(1 for v, t, _w in published if (v, t) not in rows)
+        rows = {(e.vehicle, e.payload["seq"]): e.wall for e in j.events(("bearing",))}
+    lat = np.array([1e3 * (rows[(v, k)] - w) for v, k, w in published if (v, k) in rows])
+    lost = sum(1 for v, k, _w in published if (v, k) not in rows)
     inputs_per_s = n * (2 * rate + 2)   # a position and a bearing per bearing, heartbeats at 2 Hz
     write_p99 = float(np.percentile(write_ms, 99)) if write_ms else math.nan
     return {"vehicles": n, "published": len(published), "journaled": len(rows), "lost": lost, "dropped": dropped,
