@@ -1,4 +1,4 @@
-"""Monte Carlo harness throughput: runs per second per strategy, one core and two (issue 7 item 4).
+"""Monte Carlo harness throughput: runs per second per strategy, one core and two.
 
     python benchmarks/montecarlo.py [--runs 6] [--steps 120] [--estimator graph] [--scenario paper-2016]
                                     [--no-full] [--full-out DIR]

@@ -1,4 +1,4 @@
-"""Vision bridge throughput and accuracy (issue 4 §5).
+"""Vision bridge throughput and accuracy.
 
 Renders N encoded 640x480 frames with known azimuths (rendering and encoding not
 timed), then times decode + detection + azimuth on one core (cv2.setNumThreads(1)).

@@ -1,4 +1,4 @@
-"""A MAVLink 2 link to one vehicle, carried over Zenoh (DESIGN §5, issue 4 §2).
+"""A MAVLink 2 link to one vehicle, carried over Zenoh (DESIGN §5).
 
 Keys: ``<prefix>/<vehicle>/mavlink/out`` carries frames from the vehicle,
 ``<prefix>/<vehicle>/mavlink/in`` frames to it. A link with ``side="vehicle"``

@@ -1,4 +1,4 @@
-"""Mirror one vehicle's Zenoh MAVLink keys to a UDP/TCP endpoint and back (issue 4 §4).
+"""Mirror one vehicle's Zenoh MAVLink keys to a UDP/TCP endpoint and back.
 
 Like mavlink-router: raw frames both ways, never re-encoded, so MAVLink 2 signatures
 survive. The endpoint is a pymavlink connection string:

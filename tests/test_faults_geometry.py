@@ -1,4 +1,4 @@
-"""Degenerate geometry and ill-posed graphs (issue 8, Faults): no crash, and the state says
+"""Degenerate geometry and ill-posed graphs: no crash, and the state says
 why the source is not (yet) observable."""
 
 from __future__ import annotations

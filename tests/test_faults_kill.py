@@ -1,5 +1,5 @@
 """SIGKILL the service at random steps of a lockstep mission and restart it on the same
-journal (issue 8, Faults).
+journal.
 
 The service is a real ``robustloc serve`` subprocess connected over Zenoh/TCP to the test
 process, which runs the seeded lockstep SITL. Kill points (seeded): just *before* the

@@ -1,4 +1,4 @@
-"""Link faults between the SITL and the service (issue 8, Faults).
+"""Link faults between the SITL and the service.
 
 The SITL's Zenoh peer reaches the service only through a TCP proxy in this test, so the
 link can be *stalled* (nothing forwarded, both directions: a radio fade) or *cut*

@@ -1,4 +1,4 @@
-"""Config files given to ``robustloc serve`` (issue 8, Bad input): wrong types, missing
+"""Config files given to ``robustloc serve``: wrong types, missing
 file, bad TOML, unusable journal path -> one clear line on stderr, exit 1, nothing written;
 unknown sections and keys -> the same, and with ``--allow-unknown`` a warning and the service runs."""
 

@@ -1,4 +1,4 @@
-"""Property-based bad input on every Zenoh input key of the service (issue 8, Bad input).
+"""Property-based bad input on every Zenoh input key of the service.
 
 Keys: ``<prefix>/<v>/bearing``, ``<prefix>/<v>/mavlink/out`` (raw frames through a real
 :class:`MavlinkLink` parser), the ``config`` and ``mission`` queryables. For each

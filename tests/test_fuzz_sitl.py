@@ -1,4 +1,4 @@
-"""Bad MAVLink on the SITL's ``mavlink/in`` key (issue 8, Bad input, vehicle side).
+"""Bad MAVLink on the SITL's ``mavlink/in`` key (vehicle side).
 
 Random bytes, truncated frames, bad CRC, valid frames from an unexpected system id
 (SYSID_ENFORCE=1, as ArduPilot's GCS_MAVLINK::accept_packet), COMMAND_LONG with

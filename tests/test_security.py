@@ -1,4 +1,4 @@
-"""Security, MAVLink 2 signing between the service and the SITL (issue 8, "Security").
+"""Security, MAVLink 2 signing between the service and the SITL.
 
 The service and the SITL rover share one 0600 key made by the test. A five-step mission runs
 signed end to end; then a rogue Zenoh session connected to the SITL's session injects

@@ -1,4 +1,4 @@
-"""Security, Zenoh side (issue 8): TLS with mutual authentication, and access control.
+"""Security, Zenoh side: TLS with mutual authentication, and access control.
 
 Certificates come from a throw-away CA the test makes with the ``openssl`` CLI (the venv
 has no ``cryptography``). The configs are the shipped examples

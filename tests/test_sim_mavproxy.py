@@ -1,4 +1,4 @@
-"""MAVProxy (from PyPI, in the venv) drives the SITL rover over UDP, headless (issue 5)."""
+"""MAVProxy (from PyPI, in the venv) drives the SITL rover over UDP, headless."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""SITL rover over real UDP with a real pymavlink client (issue 5)."""
+"""SITL rover over real UDP with a real pymavlink client."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The SITL rover over real Zenoh: a gcs-side MavlinkLink drives it, bearings,
-camera frames and truth arrive on their keys (issue 5)."""
+camera frames and truth arrive on their keys."""
 
 from __future__ import annotations
 

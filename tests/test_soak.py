@@ -1,4 +1,4 @@
-"""Bounded soak (issue 8, Load): several realtime SITL rovers taking bearings at full rate
+"""Bounded soak: several realtime SITL rovers taking bearings at full rate
 (SIM_BRG_RATE 50 Hz each, plus one per arrival) while the service drives all of them over
 real Zenoh. Memory (RSS) stays bounded, no valid bearing is dropped (each one the rovers
 published is in the journal), latency publish -> durable in the journal p99 reported.
