@@ -18,6 +18,7 @@ import json
 import os
 import random
 import signal
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -41,6 +42,16 @@ STEPS = 14
 SEED = 11
 
 
+def journaled_restarts(journal) -> int:
+    """Restart events in a journal file, read-only beside the service writing it."""
+    try:
+        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
+            rows = db.execute("SELECT payload FROM events WHERE kind='config'").fetchall()
+    except sqlite3.Error:
+        return 0
+    return sum(1 for (p,) in rows if json.loads(p).get("reason") == "restart")
+
+
 class Run:
     """A seeded lockstep SITL in this process, the service as a subprocess."""
 
@@ -58,18 +69,24 @@ class Run:
         self.bearings_published: list[tuple[float, float]] = []
         self.proc: subprocess.Popen | None = None
         self.kills = 0
+        self.starts = 0
+        #: kills of a restarted service before it had journaled its restart (still starting up)
+        self.early = 0
         self.sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=SEED, lockstep=True), session=self.session)
         self.sitl.add_truth_sink(lambda p: self.truth.append(json.loads(p)))
         self.sitl.add_bearing_sink(lambda r: self.bearings_published.append((r.time, r.azimuth)))
         self.env = dict(os.environ, PYTHONUNBUFFERED="1")
 
     def start_service(self) -> None:
+        self.starts += 1
         self.proc = subprocess.Popen([sys.executable, "-m", "robustloc.cli", "serve", "--config", str(self.cfg)],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=self.env)
 
     def kill(self) -> None:
         proc = self.proc
         if proc is not None and proc.poll() is None:
+            if journaled_restarts(self.journal) < self.starts - 1:
+                self.early += 1
             proc.send_signal(signal.SIGKILL)
             self.kills += 1
 
@@ -177,6 +194,9 @@ def test_sigkill_at_random_steps_resumes_and_matches_uninterrupted_run(tmp_path)
     assert final.bearings == ref_final.bearings == STEPS + 1   # + the arming look
     np.testing.assert_allclose(final.source, ref_final.source, rtol=0, atol=1e-9)
     np.testing.assert_allclose(final.source_cov, ref_final.source_cov, rtol=0, atol=1e-9)
+    # each restart that got as far as its journal wrote one restart event, and none other
+    # did: a kill that lands while a restarted service is still starting up (possible
+    # under load: the rover may arrive meanwhile) leaves none, and changes nothing else
     restarts = sum(1 for e in events if e.kind == "config" and e.payload.get("reason") == "restart")
-    assert restarts == run.kills
+    assert run.kills - run.early <= restarts <= run.kills, (restarts, run.kills, run.early)
     print(f"\nkills: {fired}; {len(events)} journal events; final source {final.source}")
