@@ -61,6 +61,13 @@ class Rows:
         self._a[0] = first
         self._n = 1
 
+    @classmethod
+    def empty(cls, width: int) -> "Rows":
+        """No rows yet, of ``width`` columns."""
+        rows = cls(np.zeros(width))
+        rows._n = 0
+        return rows
+
     def append(self, row) -> None:
         if self._n == len(self._a):
             grown = np.empty((len(self._a) + max(16, int(GROWTH * len(self._a))),) + self._a.shape[1:])
@@ -514,14 +521,14 @@ class BearingArchive:
     anchor moves) or when the estimate moves."""
 
     def __init__(self) -> None:
-        self.rows: Rows | None = None
+        self.rows = Rows.empty(9)
         #: the frame of the last full build (None before the first build)
         self.frame: _Frame | None = None
         #: the information carried since, along the walk (:class:`_Chain`)
         self.chain: _Chain | None = None
 
     def __len__(self) -> int:
-        return 0 if self.rows is None else len(self.rows)
+        return len(self.rows)
 
     def add(self, walk: RandomWalk, pose_index: int, azimuth: float, sigma: float,
             heading_var: float = 0.0) -> None:
@@ -531,10 +538,7 @@ class BearingArchive:
         dr, cov = walk.dr[pose_index], walk.cum[pose_index]
         row = (float(pose_index), float(azimuth), float(sigma), dr[0], dr[1], cov[0], cov[1], cov[3],
                float(heading_var))
-        if self.rows is None:
-            self.rows = Rows(np.array(row))
-        else:
-            self.rows.append(row)
+        self.rows.append(row)
 
     def factor(self, walk: RandomWalk, anchor: int, anchor_pose, source, source_key: int, anchor_key: int,
                loss: str = "none", k: float = 3.0, source_cov=None,

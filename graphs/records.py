@@ -140,74 +140,66 @@ def _no_baseline(n: int) -> str:
     return f"no baseline: all {n} bearings from one position"
 
 
-class BearingLog:
+class _RowLog:
+    """Records as rows of one growable float array (:class:`Rows`), ``WIDTH`` columns;
+    indexing, slicing and iteration give the records :meth:`_item` builds on demand."""
+
+    WIDTH = 0
+
+    def __init__(self) -> None:
+        self._rows = Rows.empty(self.WIDTH)
+
+    @property
+    def array(self) -> np.ndarray:
+        return self._rows.array
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    @staticmethod
+    def _item(row):
+        raise NotImplementedError
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self._item(r) for r in self.array[k]]
+        return self._item(self.array[k])
+
+    def __iter__(self):
+        return (self._item(r) for r in self.array)
+
+
+class BearingLog(_RowLog):
     """Every accepted bearing, stored compactly as rows (vehicle, pose index, azimuth,
     body?, sigma): 40 bytes a bearing instead of a Python object, so a service taking
     thousands of bearings a second for hours keeps a bounded per-bearing cost. Indexing
     and iteration give :class:`BearingRecord` objects built on demand."""
 
-    def __init__(self) -> None:
-        self._rows: Rows | None = None
+    #: rows: vehicle, pose index, azimuth (rad), 1.0 if body frame, sigma (rad)
+    WIDTH = 5
 
     def append(self, rec: BearingRecord) -> None:
-        row = (rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if rec.frame == "body" else 0.0, rec.sigma)
-        if self._rows is None:
-            self._rows = Rows(np.array(row, dtype=float))
-        else:
-            self._rows.append(row)
-
-    @property
-    def array(self) -> np.ndarray:
-        """(K, 5) rows: vehicle, pose index, azimuth (rad), 1.0 if body frame, sigma (rad)."""
-        return self._rows.array if self._rows is not None else np.zeros((0, 5))
-
-    def __len__(self) -> int:
-        return 0 if self._rows is None else len(self._rows)
+        self._rows.append((rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if rec.frame == "body" else 0.0, rec.sigma))
 
     @staticmethod
-    def _record(row) -> BearingRecord:
+    def _item(row) -> BearingRecord:
         return BearingRecord(int(row[0]), int(row[1]), float(row[2]), "body" if row[3] > 0 else "world", float(row[4]))
 
-    def __getitem__(self, k):
-        if isinstance(k, slice):
-            return [self._record(r) for r in self.array[k]]
-        return self._record(self.array[k])
 
-    def __iter__(self):
-        return (self._record(r) for r in self.array)
-
-
-class StepLog:
+class StepLog(_RowLog):
     """Every odometry step of a vehicle as rows (dx, dy, heading): 24 bytes a step in one
     growable array instead of a tuple of an ndarray and a float (about 200 bytes).
     Indexing gives ``(displacement (2,), heading)``, a slice a list of them, as before."""
 
-    def __init__(self) -> None:
-        self._rows: Rows | None = None
+    #: rows: displacement x, y (m, world), heading after the step (rad)
+    WIDTH = 3
 
     def append(self, d: np.ndarray, heading: float) -> None:
-        row = (d[0], d[1], heading)
-        if self._rows is None:
-            self._rows = Rows(np.array(row, dtype=float))
-        else:
-            self._rows.append(row)
+        self._rows.append((d[0], d[1], heading))
 
-    @property
-    def array(self) -> np.ndarray:
-        """(N, 3) rows: displacement x, y (m, world), heading after the step (rad)."""
-        return self._rows.array if self._rows is not None else np.zeros((0, 3))
-
-    def __len__(self) -> int:
-        return 0 if self._rows is None else len(self._rows)
-
-    def __getitem__(self, k):
-        if isinstance(k, slice):
-            return [(r[:2].copy(), float(r[2])) for r in self.array[k]]
-        r = self.array[k]
-        return r[:2].copy(), float(r[2])
-
-    def __iter__(self):
-        return ((r[:2].copy(), float(r[2])) for r in self.array)
+    @staticmethod
+    def _item(row) -> tuple[np.ndarray, float]:
+        return row[:2].copy(), float(row[2])
 
 
 class VehicleTrack:

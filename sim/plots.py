@@ -223,12 +223,9 @@ def error_figure(config, data, summary, command=None):
     return fig
 
 
-def paired_figure(config, summary, command=None, quantity: str = "ratio"):
-    """Median per-run error ratio (``quantity="ratio"``, log axis) or difference
-    (``"difference"``, m) to the baseline with its paired bootstrap 95 % CI, by checkpoint;
-    filled markers where the verdict is significant."""
-    if quantity == "difference":
-        return _difference_figure(config, summary, command)
+def _paired_axes(config, summary):
+    """(pyplot, baseline, per-strategy summary, paired strategies, checkpoints, fig, ax) of
+    a paired-comparison figure: one row a strategy."""
     plt = _pyplot()
     baseline = summary.get("baseline")
     per = summary["strategies"]
@@ -237,6 +234,16 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
     fig, ax = plt.subplots(figsize=(8.0, 0.42 * max(len(names), 1) + 1.9))
     if not names:
         ax.text(0.5, 0.5, f"no paired comparison (baseline {baseline} not run)", ha="center", transform=ax.transAxes)
+    return plt, baseline, per, names, cps, fig, ax
+
+
+def paired_figure(config, summary, command=None, quantity: str = "ratio"):
+    """Median per-run error ratio (``quantity="ratio"``, log axis) or difference
+    (``"difference"``, m) to the baseline with its paired bootstrap 95 % CI, by checkpoint;
+    filled markers where the verdict is significant."""
+    if quantity == "difference":
+        return _difference_figure(config, summary, command)
+    plt, baseline, per, names, cps, fig, ax = _paired_axes(config, summary)
     markers = ("o", "s", "D")
     offsets = np.linspace(-0.25, 0.25, len(cps))
     ends = [v for s in names for cp in cps for v in per[s]["paired"][cp]["median_ratio_ci"] if v is not None and v > 0]
@@ -281,14 +288,7 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
 
 
 def _difference_figure(config, summary, command=None):
-    plt = _pyplot()
-    baseline = summary.get("baseline")
-    per = summary["strategies"]
-    names = [s for s in config.strategies if per[s].get("paired")]
-    cps = summary["checkpoints"]
-    fig, ax = plt.subplots(figsize=(8.0, 0.42 * max(len(names), 1) + 1.9))
-    if not names:
-        ax.text(0.5, 0.5, f"no paired comparison (baseline {baseline} not run)", ha="center", transform=ax.transAxes)
+    plt, baseline, per, names, cps, fig, ax = _paired_axes(config, summary)
     offsets = np.linspace(-0.25, 0.25, len(cps))
     # a symmetric-log axis (linear within 0.1 % of the initial range): differences of a few mm
     # and of a metre (a rule far off) on one axis
