@@ -328,9 +328,11 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
 
     # -- archive -------------------------------------------------------------------------
     def _archive_record(self, rec: BearingRecord) -> None:
-        heading_var = self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0
-        self._archives[rec.vehicle].add(self._walks[rec.vehicle], rec.pose_index, self.world_azimuth(rec),
-                                        rec.sigma, heading_var)
+        azimuth, heading_var = rec.azimuth, 0.0
+        if rec.frame == "body":
+            heading, heading_var = self.measured_heading(rec.vehicle, rec.pose_index)
+            azimuth = wrap_angle(azimuth + heading)
+        self._archives[rec.vehicle].add(self._walks[rec.vehicle], rec.pose_index, azimuth, rec.sigma, heading_var)
 
     def _anchors(self) -> dict[int, int]:
         """Each vehicle's oldest pose in the window after this update (window keys and
@@ -548,7 +550,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         if recs:
             parts_u.append(np.array([self.tracks[r.vehicle].poses[r.pose_index][:2] for r in recs]))
             parts_m.append(np.array([self.world_azimuth(r) for r in recs]))
-            parts_s.append(np.array([math.sqrt(r.sigma**2 + (self.config.odometry_heading_std**2
+            parts_s.append(np.array([math.sqrt(r.sigma**2 + (self.measured_heading(r.vehicle, r.pose_index)[1]
                                                             if r.frame == "body" else 0.0)) for r in recs]))
         if not parts_m:
             return np.zeros((0, 2)), np.zeros(0), np.zeros(0)

@@ -295,9 +295,25 @@ class EstimatorBase:
 
     # -- helpers -------------------------------------------------------------------------
     def world_azimuth(self, rec: BearingRecord) -> float:
+        """``rec`` in the world frame, turned by its pose's latest heading estimate."""
         if rec.frame == "world":
             return rec.azimuth
         return wrap_angle(rec.azimuth + self.tracks[rec.vehicle].poses[rec.pose_index][2])
+
+    def measured_heading(self, vehicle: int, pose_index: int) -> tuple[float, float]:
+        """The heading measured at a pose and its variance (rad, rad^2): the start pose's
+        given heading with ``start_heading_std``, else the heading measured after the step
+        that reached the pose with the odometry's heading std.
+
+        It is the only factor on a pose's heading besides the pose's body-frame bearings
+        (the odometry's translation is in the world frame), so integrating the heading out
+        turns a body-frame bearing ``b`` into the world-frame bearing ``b + heading`` whose
+        error shares this variance with the pose's other body-frame bearings. The heading
+        *estimate* would count those bearings twice: they moved it."""
+        tr = self.tracks[vehicle]
+        if pose_index == 0:
+            return float(tr.start[2]), self.config.start_heading_std**2
+        return float(tr.steps[pose_index - 1][1]), self.config.odometry_heading_std**2
 
     def bearing_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions (K, 2) of every bearing (latest pose estimates) and world azimuths (K,).

@@ -250,6 +250,42 @@ def _streamed(per_pose, seed, frame):
     return snap, batch_optimum(est)
 
 
+def _tagged_earlier(seed, back, heading_std, lag=5, steps=60):
+    """60 steps of :func:`_streamed`'s drive; each step, three body-frame bearings of sigma
+    0.01 rad on the pose ``back`` poses before the latest (the start pose while there is
+    none), as a sensor whose readings arrive late would tag them."""
+    rng = np.random.default_rng(seed)
+    est = E.GraphEstimator(E.EstimatorConfig(lag=lag, motion=MotionNoise(0.5, math.radians(5.0)), bearing_std=0.01,
+                                             heading_std=heading_std))
+    src, pos = np.array([6.0, 4.0]), [np.zeros(2)]
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    for k in range(steps):
+        h = 0.1 * k
+        d = 0.2 * np.array([math.cos(h), math.sin(h)])
+        est.add_odometry(1, d, h)
+        pos.append(pos[-1] + d * (1 + rng.uniform(-0.5, 0.5)))
+        j = max(0, len(pos) - 1 - back)
+        heading = 0.1 * (j - 1) if j else 0.0     # the heading measured after the step that reached pose j
+        for _ in range(3):
+            z = azimuth(src, pos[j]) + rng.normal(0.0, 0.01)
+            est.add_bearing(1, wrap_angle(z - heading), sigma=0.01, frame="body", pose_index=j)
+        snap = est.update()
+    return snap, batch_optimum(est)
+
+
+@pytest.mark.parametrize("heading_std", [1e-3, None])
+def test_body_frame_bearings_on_earlier_poses_keep_the_batch_covariance(heading_std):
+    """Bearings on the start pose are turned to the world frame with the start prior's
+    heading and variance, not the odometry's nor the estimate they moved (the determinant
+    ratio was 0.48 with a 1e-3 rad heading std and 1.52 with the default)."""
+    for seed, back in ((0, 1), (1, 3)):
+        snap, best = _tagged_earlier(seed, back, heading_std)
+        ratio = np.linalg.det(snap.source_cov) / np.linalg.det(best.source_cov)
+        assert 0.85 < ratio < 1.2, (seed, back, ratio)
+        d = snap.source - best.source
+        assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < 0.7, (seed, back)
+
+
 @pytest.mark.parametrize("per_pose,frame,gap", [(4, "world", 0.6), (20, "world", 0.7), (20, "body", 0.7)])
 def test_several_bearings_a_pose_keep_the_batch_covariance_when_odometry_dominates(per_pose, frame, gap):
     """A streaming sensor with dominant odometry: the bearings of one pose share its
