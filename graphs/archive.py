@@ -165,6 +165,11 @@ RELINEARIZE_HEADING = 1e-2
 #: implausible under the bridge's prior (|eta|^2 above this many times its dimension,
 #: e.g. after a re-solve moved the source far): then at the conditional mean, zero
 BRIDGE_PLAUSIBLE = 9.0
+#: the start pose is a free keyframe of the bridge (its spread given the anchor kept) when
+#: its prior covariance's trace is above this fraction of the anchor's walk covariance;
+#: below it, a fixed one (the spread it leaves out is below that fraction: the default start
+#: std of 1e-6 m against the paper's odometry)
+START_KEYFRAME = 1e-3
 
 
 class _Frame:
@@ -184,10 +189,19 @@ class _Frame:
         self.shift = self.ua[:2] - walk.dr[anchor]
         self.v = self.s_a_inv @ self.shift
         inner = keyframes(walk, anchor, self.src, rows)
-        self.inner = inner[np.r_[True, np.diff(inner) > 0] & (inner > 0) & (inner < anchor)]
-        self.kf = np.r_[0, self.inner, anchor]
+        inner = inner[np.r_[True, np.diff(inner) > 0] & (inner > 0) & (inner < anchor)]
+        if 0 < anchor and np.trace(walk.covariance(0)) > START_KEYFRAME * np.trace(self.s_a):
+            # an uncertain start is a keyframe of the bridge like the others, after a fixed
+            # point of no variance at the start's mean (index -1: S = 0, deviation 0)
+            self.inner = np.r_[0, inner]
+            self.kf = np.r_[-1, self.inner, anchor]
+            self.cum_kf = np.r_[np.zeros((1, 4)), cum[self.kf[1:]]]
+        else:
+            # a start known to within START_KEYFRAME of the anchor's spread: a fixed keyframe
+            self.inner = inner
+            self.kf = np.r_[0, self.inner, anchor]
+            self.cum_kf = cum[self.kf].copy()      # S at the keyframes (rows of 4)
         self.nk = len(self.inner)
-        self.cum_kf = cum[self.kf].copy()          # S at the keyframes (rows of 4)
         self.ncol = 4 + 2 * self.nk
         self.h = np.zeros((self.ncol, self.ncol))
         self.b = np.zeros(self.ncol)

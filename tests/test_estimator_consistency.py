@@ -286,6 +286,28 @@ def test_body_frame_bearings_on_earlier_poses_keep_the_batch_covariance(heading_
         assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < 0.7, (seed, back)
 
 
+def test_an_uncertain_start_is_a_free_keyframe_of_the_archive():
+    """A start prior of 3 cm with 1 % odometry: the archive keeps the start's spread given
+    the anchor (it fixed it, and the determinant ratio to the batch was 0.76-0.80)."""
+    for seed in (0, 1):
+        rng = np.random.default_rng(seed)
+        est = E.GraphEstimator(E.EstimatorConfig(lag=5, motion=MotionNoise(0.01, math.radians(5.0)), bearing_std=0.01,
+                                                 start_position_std=0.03))
+        src, pos = np.array([6.0, 4.0]), rng.normal(0.0, 0.03, 2)
+        est.add_vehicle(1, (0.0, 0.0, 0.0))
+        for k in range(60):
+            d = 0.2 * np.array([math.cos(0.1 * k), math.sin(0.1 * k)])
+            est.add_odometry(1, d, 0.1 * k)
+            pos = pos + d * (1 + rng.uniform(-0.01, 0.01))
+            est.add_bearing(1, azimuth(src, pos) + rng.normal(0.0, 0.01), sigma=0.01)
+            snap = est.update()
+        best = batch_optimum(est)
+        ratio = np.linalg.det(snap.source_cov) / np.linalg.det(best.source_cov)
+        assert 0.9 < ratio < 1.1, (seed, ratio)
+        d = snap.source - best.source
+        assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < 0.1, seed
+
+
 @pytest.mark.parametrize("per_pose,frame,gap", [(4, "world", 0.6), (20, "world", 0.7), (20, "body", 0.7)])
 def test_several_bearings_a_pose_keep_the_batch_covariance_when_odometry_dominates(per_pose, frame, gap):
     """A streaming sensor with dominant odometry: the bearings of one pose share its
