@@ -172,6 +172,39 @@ BRIDGE_PLAUSIBLE = 9.0
 START_KEYFRAME = 1e-3
 
 
+def _pose_sums(a: np.ndarray, wi: np.ndarray, r: np.ndarray, inv: np.ndarray, n: int) -> np.ndarray:
+    """Per pose (``inv``: each row's pose among ``n``), the sums that :func:`_pose_information`
+    reads: ``W`` and ``T = sum w_i r_i`` of its world-frame rows and of its body-frame
+    rows, and the heading variance the body-frame ones share (rows of 5)."""
+    hv = a[:, 8]
+    body = hv > 0.0
+    out = np.zeros((n, 5))
+    out[:, 0] = np.bincount(inv, np.where(body, 0.0, wi), n)
+    out[:, 1] = np.bincount(inv, np.where(body, 0.0, wi * r), n)
+    out[:, 2] = np.bincount(inv, np.where(body, wi, 0.0), n)
+    out[:, 3] = np.bincount(inv, np.where(body, wi * r, 0.0), n)
+    np.maximum.at(out[:, 4], inv, hv)
+    return out
+
+
+def _pose_information(sums: np.ndarray, c) -> tuple[np.ndarray, np.ndarray]:
+    """The information along a pose's Jacobian and its weighted residual, from its
+    :func:`_pose_sums` and the variance ``c`` its rows share through its position.
+
+    Body-frame rows also share their heading's error ``v``: as a group they are one
+    measurement of precision ``W_b / (1 + v W_b)`` and residual sum ``T_b / (1 + v W_b)``
+    (Sherman-Morrison); beside the world-frame group (``W_a``, ``T_a``), the pose has
+    ``P = W_a + W_b / (1 + v W_b)``, and the shared ``c`` makes it ``P / (1 + c P)``.
+    Exact for the Gaussian model, for any mix of the two frames on one pose."""
+    sums = np.asarray(sums, dtype=float)
+    wa, ta, wb, tb, v = (sums[..., i] for i in range(5))
+    q = 1.0 / (1.0 + v * wb)
+    p = wa + wb * q
+    t = ta + tb * q
+    d = 1.0 + c * p
+    return p / d, t / d
+
+
 class _Frame:
     """What one build of the archive factor fixes: the anchor, the linearisation point, the
     keyframes of the bridge, and the normal equations of the rows so far (before the
@@ -222,8 +255,8 @@ class _Frame:
             if np.all(np.isfinite(eta0)) and float(eta0 @ eta0) <= BRIDGE_PLAUSIBLE * len(eta0):
                 self.eta0 = eta0
                 self.zpad[1:-1] = (self._root[4:, 4:] @ eta0).reshape(-1, 2)
-        #: per pose index: W = sum rho / sigma^2 and T = sum rho r / sigma^2 of its rows folded
-        self.w, self.t = np.zeros(0), np.zeros(0)
+        #: per pose index: the :func:`_pose_sums` of its rows folded so far
+        self.sums = np.zeros((0, 5))
 
     def terms(self, a: np.ndarray, jacobian: bool = True):
         """Rows ``a`` (archive rows) at this frame: (jac (ncol, m) or None, residuals
@@ -296,27 +329,28 @@ class _Frame:
         ``D + c 1 1^T``, whose information is exactly ``W / (1 + c W)`` along ``J`` with
         ``W = sum rho_i / sigma_i^2``, and whose mean is the ``rho_i / sigma_i^2``-weighted
         one (Sherman-Morrison). So a pose contributes ``J J^T W / (1 + c W)`` and
-        ``J T / (1 + c W)``, ``T = sum rho_i r_i / sigma_i^2``; the per-pose sums are kept,
-        and a pose that gains rows later has its contribution replaced (O(new rows))."""
+        ``J T / (1 + c W)``, ``T = sum rho_i r_i / sigma_i^2`` (its body-frame rows also
+        sharing their heading's error: :func:`_pose_information`); the per-pose sums are
+        kept, and a pose that gains rows later has its contribution replaced (O(new rows))."""
         jac, r, _u, c = self.terms(a)
         sig0 = a[:, 2]
         rho = np.ones(len(r)) if self.loss == "none" else \
             robust_weight(r / np.sqrt(sig0 * sig0 + c), self.loss, self.k)
-        wi = rho / (sig0 * sig0)
         poses, first, inv = np.unique(a[:, 0].astype(np.int64), return_index=True, return_inverse=True)
-        dw, dt = np.bincount(inv, wi), np.bincount(inv, wi * r)
-        if len(self.w) <= poses[-1]:
-            size = int(poses[-1]) + 1 + max(16, int(GROWTH * len(self.w)))
-            self.w, self.t = (np.r_[x, np.zeros(size - len(x))] for x in (self.w, self.t))
-        w_old, t_old = self.w[poses], self.t[poses]
-        w_new, t_new = w_old + dw, t_old + dt
-        cp = c[first]
-        alpha = w_new / (1.0 + cp * w_new) - w_old / (1.0 + cp * w_old)
-        beta = t_new / (1.0 + cp * w_new) - t_old / (1.0 + cp * w_old)
+        add = _pose_sums(a, rho / (sig0 * sig0), r, inv, len(poses))
+        if len(self.sums) <= poses[-1]:
+            size = int(poses[-1]) + 1 + max(16, int(GROWTH * len(self.sums)))
+            self.sums = np.r_[self.sums, np.zeros((size - len(self.sums), 5))]
+        old = self.sums[poses]
+        new = old + add
+        new[:, 4] = np.maximum(old[:, 4], add[:, 4])
+        cp = (c - a[:, 8])[first]                   # the part shared through the position
+        w_new, t_new = _pose_information(new, cp)
+        w_old, t_old = _pose_information(old, cp)
         jp = jac[:, first]
-        self.h += (jp * alpha) @ jp.T
-        self.b += jp @ beta
-        self.w[poses], self.t[poses] = w_new, t_new
+        self.h += (jp * (w_new - w_old)) @ jp.T
+        self.b += jp @ (t_new - t_old)
+        self.sums[poses] = new
         self.n += len(a)
 
     def _bridge_root(self) -> np.ndarray:
@@ -427,7 +461,7 @@ class _Chain:
         self.src = np.asarray(src, dtype=float).copy()
         self.ua = np.asarray(ua, dtype=float)[:2].copy()       # the anchor's linearisation point
         self.h, self.b = h, b
-        self.pose_w = self.pose_t = 0.0                          # W, T of the anchor pose's rows
+        self.pose = np.zeros(5)                                  # _pose_sums of the anchor pose's rows
         self.built_at = n                                        # rows at the last full build
         self.heading = math.nan                                  # the anchor's heading at the last factor
 
@@ -436,8 +470,8 @@ class _Chain:
         h, b = fr.reduced()
         m = _tangent(fr.ua[2]).T                                # body = R^T world
         ch = cls(fr.anchor, fr.src, fr.ua, m.T @ h @ m, m.T @ b, fr.loss, fr.k, fr.n)
-        if len(fr.w) > fr.anchor:
-            ch.pose_w, ch.pose_t = float(fr.w[fr.anchor]), float(fr.t[fr.anchor])
+        if len(fr.sums) > fr.anchor:
+            ch.pose = fr.sums[fr.anchor].copy()
         return ch
 
     def holds(self, source, source_cov, loss: str, k: float) -> bool:
@@ -458,18 +492,18 @@ class _Chain:
         rho2 = max(dx * dx + dy * dy, 1e-300)
         g = np.array([-dy / rho2, dx / rho2])
         r = wrap_angle(math.atan2(dy, dx) - a[:, 1])
-        sig0, c = a[:, 2], float(a[0, 8])
+        sig0 = a[:, 2]
         rho = np.ones(len(r)) if self.loss == "none" else \
-            robust_weight(r / np.sqrt(sig0 * sig0 + c), self.loss, self.k)
-        wi = rho / (sig0 * sig0)
-        w_old, t_old = self.pose_w, self.pose_t
-        w_new, t_new = w_old + float(wi.sum()), t_old + float((wi * r).sum())
-        alpha = w_new / (1.0 + c * w_new) - w_old / (1.0 + c * w_old)
-        beta = t_new / (1.0 + c * w_new) - t_old / (1.0 + c * w_old)
+            robust_weight(r / np.sqrt(sig0 * sig0 + a[:, 8]), self.loss, self.k)
+        add = _pose_sums(a, rho / (sig0 * sig0), r, np.zeros(len(a), dtype=np.int64), 1)[0]
+        new = self.pose + add
+        new[4] = max(self.pose[4], add[4])
+        w_new, t_new = _pose_information(new, 0.0)    # on the anchor: no position residual
+        w_old, t_old = _pose_information(self.pose, 0.0)
         j = np.r_[g, -g]
-        self.h = self.h + alpha * np.outer(j, j)
-        self.b = self.b + beta * j
-        self.pose_w, self.pose_t = w_new, t_new
+        self.h = self.h + float(w_new - w_old) * np.outer(j, j)
+        self.b = self.b + float(t_new - t_old) * j
+        self.pose = new
         self.n += len(a)
 
     def advance(self, walk: RandomWalk, to: int, lin) -> None:
@@ -490,7 +524,7 @@ class _Chain:
             res = np.linalg.solve(low, e + ru @ off)
             self.h, self.b = jac.T @ jac, jac.T @ res
         self.anchor, self.ua = to, lin.copy()
-        self.pose_w = self.pose_t = 0.0
+        self.pose = np.zeros(5)
 
     def factor(self, source_key: int, anchor_key: int, heading: float) -> gtsam.LinearContainerFactor:
         """The normal equations as one Gaussian factor on (source, anchor pose), the anchor
@@ -642,8 +676,10 @@ class BearingArchive:
         frame's anchor (carried along the walk) at ``poses`` (the vehicle's estimates by
         index) when given. Treated as independent,
         the rows carry the information of the archive's Gaussian model: a row of a pose
-        with ``W = sum 1 / sigma_j^2`` over its rows and shared variance ``c`` has the
-        sigma ``sigma_i sqrt(1 + c W)`` (``sqrt(sigma^2 + n c)`` for n equal rows)."""
+        with ``W = sum 1 / sigma_j^2`` over its rows and information ``I``
+        (:func:`_pose_information`) has the sigma ``sigma_i sqrt(W / I)``; with one frame on
+        the pose and shared variance ``c``, ``sigma_i sqrt(1 + c W)`` (``sqrt(sigma^2 + n c)``
+        for n equal rows)."""
         if self.frame is None or not len(self):
             return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
         a = self.rows.array
@@ -655,6 +691,9 @@ class BearingArchive:
                 u[later] = np.array([np.asarray(poses[int(p)], dtype=float)[:2] for p in a[later, 0]])
                 c[later] = a[later, 8]
         sig0 = a[:, 2]
-        _p, inv = np.unique(a[:, 0].astype(np.int64), return_inverse=True)
-        w = np.bincount(inv, 1.0 / (sig0 * sig0))[inv]
-        return u, a[:, 1].copy(), sig0 * np.sqrt(1.0 + c * w)
+        poses, first, inv = np.unique(a[:, 0].astype(np.int64), return_index=True, return_inverse=True)
+        wi = 1.0 / (sig0 * sig0)
+        p, _t = _pose_information(_pose_sums(a, wi, np.zeros(len(a)), inv, len(poses)), 0.0)
+        w = np.bincount(inv, wi)
+        scale = (1.0 + (c - a[:, 8])[first] * p) * (w / np.maximum(p, 1e-300))   # W over the pose's information
+        return u, a[:, 1].copy(), sig0 * np.sqrt(scale)[inv]

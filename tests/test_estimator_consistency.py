@@ -286,6 +286,31 @@ def test_body_frame_bearings_on_earlier_poses_keep_the_batch_covariance(heading_
         assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < 0.7, (seed, back)
 
 
+def test_a_pose_with_both_frames_keeps_the_batch_covariance():
+    """One world-frame and three body-frame bearings a pose, 50x odometry and the default
+    5 deg heading: all share the position's error, only the body-frame ones the heading's
+    (the archive took one shared variance for the pose: determinant ratio 0.62-0.69)."""
+    for seed in (0, 1):
+        rng = np.random.default_rng(seed)
+        est = E.GraphEstimator(E.EstimatorConfig(lag=5, motion=MotionNoise(0.5, math.radians(5.0)), bearing_std=0.01))
+        src, pos = np.array([6.0, 4.0]), np.zeros(2)
+        est.add_vehicle(1, (0.0, 0.0, 0.0))
+        for k in range(60):
+            h = 0.1 * k
+            d = 0.2 * np.array([math.cos(h), math.sin(h)])
+            est.add_odometry(1, d, h)
+            pos = pos + d * (1 + rng.uniform(-0.5, 0.5))
+            est.add_bearing(1, azimuth(src, pos) + rng.normal(0.0, 0.01), sigma=0.01)
+            for _ in range(3):
+                est.add_bearing(1, wrap_angle(azimuth(src, pos) + rng.normal(0.0, 0.01) - h), sigma=0.01, frame="body")
+            snap = est.update()
+        best = batch_optimum(est)
+        ratio = np.linalg.det(snap.source_cov) / np.linalg.det(best.source_cov)
+        assert 0.85 < ratio < 1.2, (seed, ratio)
+        d = snap.source - best.source
+        assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < 0.3, seed
+
+
 def test_an_uncertain_start_is_a_free_keyframe_of_the_archive():
     """A start prior of 3 cm with 1 % odometry: the archive keeps the start's spread given
     the anchor (it fixed it, and the determinant ratio to the batch was 0.76-0.80)."""
