@@ -309,7 +309,10 @@ class Plan(_Message):
 
     heading: rad, world frame, wrapped. target: (north, east, down) m in MAV_FRAME_LOCAL_NED,
     the position sent as SET_POSITION_TARGET_LOCAL_NED. criterion: name; score: its value
-    for the chosen heading. time: s.
+    for the chosen heading. time: s. candidates / candidate_scores (optional, only when the
+    service is configured to carry them: ``plan_candidates``): headings of the planner's
+    grid, rad, world frame, and the criterion's value at each before the guard (null where
+    undefined); the chosen heading may lie between them (the planner refines).
     """
 
     TYPE: ClassVar[str] = "plan"
@@ -321,21 +324,42 @@ class Plan(_Message):
     criterion: str
     score: float
     time: float = 0.0
+    candidates: tuple[float, ...] = ()
+    candidate_scores: tuple[float | None, ...] = ()
 
     def __post_init__(self) -> None:
         k = self.TYPE
         object.__setattr__(self, "vehicle", _int(self.vehicle, k, "vehicle"))
         object.__setattr__(self, "step", _int(self.step, k, "step"))
+        c, cs = self.candidates, self.candidate_scores
+        if type(c) is not tuple or type(cs) is not tuple or c or cs:   # (the default: nothing to check)
+            self._check_candidates()
         object.__setattr__(self, "heading", wrap_angle(_float(self.heading, k, "heading")))
         object.__setattr__(self, "target", _vector(self.target, 3, k, "target"))
         object.__setattr__(self, "criterion", _str(self.criterion, k, "criterion"))
         object.__setattr__(self, "score", _float(self.score, k, "score"))
         object.__setattr__(self, "time", _float(self.time, k, "time"))
 
+    def _check_candidates(self) -> None:
+        k = self.TYPE
+        for name in ("candidates", "candidate_scores"):
+            v = getattr(self, name)
+            if isinstance(v, (str, bytes, Mapping)) or not hasattr(v, "__len__"):
+                raise _fail(k, name, f"must be a list of numbers, got {v!r}")
+        if len(self.candidates) != len(self.candidate_scores):
+            raise _fail(k, "candidate_scores", f"has {len(self.candidate_scores)} values for "
+                                               f"{len(self.candidates)} candidates")
+        object.__setattr__(self, "candidates", tuple(wrap_angle(_float(h, k, f"candidates[{i}]"))
+                                                     for i, h in enumerate(self.candidates)))
+        object.__setattr__(self, "candidate_scores", tuple(
+            None if c is None else _float(c, k, f"candidate_scores[{i}]") for i, c in enumerate(self.candidate_scores)))
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "vehicle": self.vehicle, "step": self.step, "heading": self.heading, "target": list(self.target),
             "criterion": self.criterion, "score": self.score, "time": self.time,
+            **({"candidates": list(self.candidates), "candidate_scores": list(self.candidate_scores)}
+               if self.candidates else {}),
         }
 
     @classmethod
@@ -345,7 +369,8 @@ class Plan(_Message):
             vehicle=_require(obj, k, "vehicle"), step=_require(obj, k, "step"),
             heading=_require(obj, k, "heading"), target=_require(obj, k, "target"),
             criterion=_require(obj, k, "criterion"), score=_require(obj, k, "score"),
-            time=obj.get("time", 0.0),
+            time=obj.get("time", 0.0), candidates=obj.get("candidates") or (),
+            candidate_scores=obj.get("candidate_scores") or (),
         )
 
 

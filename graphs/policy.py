@@ -224,12 +224,18 @@ class Decision:
     """A chosen heading (rad, world, wrapped to (-pi, pi]), the score of the criterion used
     (nan for baselines and fallbacks), the criterion actually used ("" for baselines), and
     how it was chosen: "plan", "warmup" (the guard's warm-up criterion), "fallback-heading",
-    "fallback-perpendicular", "fallback-identification" or "baseline"."""
+    "fallback-perpendicular", "fallback-identification" or "baseline".
+
+    ``candidates`` / ``candidate_scores``: when the planner chose, its grid (rad, world)
+    and each heading's score under ``used`` before the guard (nan or inf where undefined):
+    the arrays the planner computed anyway, for a view of the choice; None otherwise."""
 
     heading: float
     score: float
     used: str
     mode: str
+    candidates: np.ndarray | None = field(default=None, repr=False, compare=False)
+    candidate_scores: np.ndarray | None = field(default=None, repr=False, compare=False)
 
 
 def usable_estimate(know: Knowledge) -> bool:
@@ -322,7 +328,7 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
                        expectation=rule.family == "expected")
     if mode == "plan" and res.criterion.key != crit.key:
         mode = "warmup"
-    return Decision(float(res.heading), float(res.score), res.criterion.key, mode)
+    return Decision(float(res.heading), float(res.score), res.criterion.key, mode, res.headings, res.scores)
 
 
 def _own_bearings(vehicles: np.ndarray, vehicle: int, window: int = 64) -> tuple[int | None, int | None]:

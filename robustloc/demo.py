@@ -40,7 +40,7 @@ from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.cli import add_common
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
-from robustloc.service.foxglove import FoxgloveView, add_foxglove_arguments, covariance_ellipse, view_from_args
+from robustloc.service.foxglove import FAN_CANDIDATES, FoxgloveView, add_foxglove_arguments, covariance_ellipse, view_from_args
 from robustloc.service.foxglove import subscribe as subscribe_view
 from robustloc.service.journal import check_creatable_dir
 from robustloc.sim.plots import map_axes
@@ -115,7 +115,8 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
     # validated before anything is written
     config = ServiceConfig(prefix=opts.prefix, vehicles=(1,), scenario=opts.scenario, criterion=opts.criterion,
                            candidates=opts.candidates, estimator=opts.estimator, guard=opts.guard,
-                           max_steps=opts.steps, journal=str(journal))
+                           max_steps=opts.steps, journal=str(journal),
+                           plan_candidates=0 if view is None else FAN_CANDIDATES)
     opts.out.mkdir(parents=True, exist_ok=True)
     for suffix in ("", "-wal", "-shm", ".lock"):
         p = Path(str(journal) + suffix)

@@ -25,7 +25,7 @@ from robustloc.service.config import load_config
 from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
 from robustloc.service.export import replay_journal, sigma_max
-from robustloc.service.foxglove import add_foxglove_arguments, health_text, run_view, view_from_args
+from robustloc.service.foxglove import FAN_CANDIDATES, add_foxglove_arguments, health_text, run_view, view_from_args
 from robustloc.service.foxglove import layout as foxglove_layout
 
 log = logging.getLogger(__name__)
@@ -120,8 +120,10 @@ def run_serve(args: argparse.Namespace) -> int:
     if args.print_config:
         print(to_toml(config), end="")
         return 0
-    svc = Service(config, tlog_dir=args.tlog_dir)   # checks everything before the view binds its port
     view = view_from_args(args)
+    if view is not None and config.plan_candidates == 0:   # the view draws the scored candidates
+        config = dataclasses.replace(config, plan_candidates=FAN_CANDIDATES)
+    svc = Service(config, tlog_dir=args.tlog_dir)   # checks everything before the view binds its port
     stop, old = _stop_on_signals()
     try:
         if view is not None:

@@ -16,7 +16,7 @@ Unknown sections and keys, wrong types and out-of-range values raise
 ones are warned about instead and listed in :attr:`ServiceConfig.warnings`). Three keys can change at run time through the ``service/config``
 queryable: ``criterion`` (a decision rule name of :mod:`robustloc.graphs.policy`, which
 fixes the horizon), ``candidates``, ``step`` (plus ``refine``, ``guard``, ``max_steps``,
-``covariance_budget``), see :data:`RUNTIME_KEYS`.
+``covariance_budget``, ``plan_candidates``), see :data:`RUNTIME_KEYS`.
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ PLAN_CPU_LIMIT = 0.05
 SERVICE_SYSTEM_ID = 245
 #: what the service commands the vehicles it controls when a mission ends
 ON_COMPLETE = ("hold", "disarm", "rtl", "none")
-RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget")
+RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget",
+                "plan_candidates")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file", "multicast_scouting")
 # what the graph is built with: journaled at start, so a replay rebuilds the same graph
 ESTIMATOR_KEYS = ("estimator", "lag", "scenario")
@@ -70,6 +71,7 @@ class ServiceConfig:
     candidates: int = 360                   # candidate headings per plan
     refine: bool = True                     # local refinement around the best candidate
     guard: bool = True                      # TrapGuard on uncertainty/posterior/lookahead rules
+    plan_candidates: int = 0                # grid headings carried, with their scores, on each plan (a live view); 0 = none
     step: float = 0.0                       # m per step; 0 = the scenario's step
     estimator: str = "graph"                # "graph" (iSAM2) or "implicit" (pseudo-linear)
     lag: int = EstimatorConfig.lag          # fixed-lag window of the graph, updates (the comparison's too)
@@ -205,6 +207,8 @@ def _validate(c: ServiceConfig) -> None:
         v = getattr(c, name)
         if not lo <= v <= hi:
             raise ConfigError(f"{name} must be in {lo}..{hi}, got {v}")
+    if not 0 <= c.plan_candidates <= MAX_CANDIDATES:
+        raise ConfigError(f"plan_candidates must be in 0..{MAX_CANDIDATES}, got {c.plan_candidates}")
     for name in ("max_steps", "max_resends"):
         if getattr(c, name) < 0:
             raise ConfigError(f"{name} must be >= 0, got {getattr(c, name)}")

@@ -30,7 +30,7 @@ from robustloc.bridges.messages import Diagnostics, Estimate, Plan
 from robustloc.bridges.signing import PayloadKeys
 from robustloc.errors import InputError, RobustlocError
 from robustloc.graphs.estimator import EstimateSnapshot, make_estimator
-from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
+from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
 from robustloc.service.api import ServiceApi
 from robustloc.service.config import ServiceConfig
 from robustloc.service.intake import BearingIntake
@@ -62,6 +62,27 @@ def estimate_message(snap: EstimateSnapshot, wall: float, **extra: Any) -> Estim
                     source_cov=cov, poses={v: tuple(p) for v, p in snap.poses.items()},
                     observable=bool(snap.observable and snap.source is not None and cov is not None),
                     reason=snap.reason, **extra)
+
+def shown_candidates(dec: Decision, n: int) -> dict[str, tuple]:
+    """The Plan fields ``candidates`` / ``candidate_scores`` of a decision: every k-th heading
+    of the planner's grid, k = ceil(grid / n), with its score (None where not finite); none
+    when ``n`` is 0 or the decision did not plan."""
+    if n <= 0 or dec.candidates is None:
+        return {}
+    k = -(-dec.candidates.size // n)
+    scores = dec.candidate_scores[::k]
+    return {"candidates": tuple(dec.candidates[::k].tolist()),
+            "candidate_scores": tuple(float(v) if math.isfinite(v) else None for v in scores.tolist())}
+
+
+def journaled_plan(plan: Plan) -> dict[str, Any]:
+    """What the journal keeps of a plan: all but the scored candidates (a view's, not the
+    mission's: they would multiply the journal's size)."""
+    d = plan.to_dict()
+    d.pop("candidates", None)
+    d.pop("candidate_scores", None)
+    return d
+
 
 class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
     """Single-threaded service logic (see module docstring)."""
@@ -160,7 +181,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if decisions and received is not None:
             self.timings["service_ms"] = 1e3 * (time.perf_counter() - received)
         if decisions:
-            self.journal.defer([("plan", vs.vehicle, p.to_dict()) for vs, p in decisions])
+            self.journal.defer([("plan", vs.vehicle, journaled_plan(p)) for vs, p in decisions])
         for i, why in refused:
             self.reject("estimator", f"refused journal #{seqs[i]}: {why}", publish=False)
         if snap is not None and snap.failure:
@@ -227,7 +248,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
     def _decide(self, vs: VehicleState) -> Plan:
         """Choose the vehicle's next target and take it as pending (in memory only)."""
         t0, cpu0 = time.perf_counter(), time.thread_time()
-        heading, criterion, score = self.plan(vs)
+        dec, criterion = self.decision(vs)
+        heading, score = dec.heading, dec.score
         self.timings["plan_ms"] = 1e3 * (time.perf_counter() - t0)
         # CPU time of this thread: what the plan costs, whatever else the machine runs
         self.timings["plan_cpu_ms"] = cpu = 1e3 * (time.thread_time() - cpu0)
@@ -237,7 +259,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         target = (cur[1] + r * math.cos(heading), cur[2] + r * math.sin(heading))
         step = sum(o.steps for o in self.vehicles.values())
         plan = Plan(vehicle=vs.vehicle, step=step, heading=heading, target=(target[0], target[1], 0.0),
-                    criterion=criterion, score=score if math.isfinite(score) else 0.0, time=cur[0])
+                    criterion=criterion, score=score if math.isfinite(score) else 0.0, time=cur[0],
+                    **shown_candidates(dec, self.config.plan_candidates))
         self.last_plan[vs.vehicle] = plan
         vs.target, vs.heading, vs.phase, vs.resends = target, heading, Phase.MOVING, 0
         return plan
@@ -252,7 +275,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if not self._can_plan(vs, now):
             return
         plan = self._decide(vs)
-        self.journal.append("plan", plan.to_dict(), vehicle=vs.vehicle)
+        self.journal.append("plan", journaled_plan(plan), vehicle=vs.vehicle)
         self._act(vs, plan, now)
 
     def plan(self, vs: VehicleState, config: ServiceConfig | None = None,
@@ -260,6 +283,13 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         """Choose the next heading of ``vs`` with the decision rule (graphs.policy): (heading
         rad, criterion used or the fallback's mode, score). ``config`` (default: the running
         one) and ``rng`` (default: the service's) for a trial plan."""
+        dec, label = self.decision(vs, config, rng)
+        return dec.heading, label, dec.score
+
+    def decision(self, vs: VehicleState, config: ServiceConfig | None = None,
+                 rng: np.random.Generator | None = None) -> tuple[Decision, str]:
+        """:meth:`plan`'s decision (graphs.policy.Decision, with the planner's scored grid)
+        and its label (the criterion used or the fallback's mode)."""
         c = config or self.config
         rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
         # other vehicles' pending moves: their targets, measured there as predicted
@@ -271,7 +301,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                                         model_sigma=sc.model_sigma, pending=pending)
         dec = next_heading(know, rule, self._rule_rng if rng is None else rng)
         label = dec.used if dec.mode in ("plan", "warmup", "fallback-identification") else dec.mode
-        return dec.heading, label or rule.name, dec.score
+        return dec, label or rule.name
 
     def publish_estimate(self) -> None:
         snap = self.snapshot

@@ -21,6 +21,7 @@ topic                                     schema                  what
                                                                   source estimate and its 3-sigma
                                                                   ellipse, the true source, each
                                                                   vehicle's chosen heading/target
+                                                                  and its scored candidates
 ``/tf``                                   foxglove.FrameTransforms  ``map`` -> ``local_ned``
 ``/robustloc/vehicle/<id>/fix``           foxglove.LocationFix    estimated position, through the
                                                                   home origin (a Map panel)
@@ -33,8 +34,10 @@ topic                                     schema                  what
 ``/robustloc/estimate|plan|diagnostics``  JSON                    the payloads as published
 ========================================  ======================  ==============================
 
-The Plan message carries the chosen heading and its score only, not every candidate's:
-the scene shows the chosen heading, not a fan of scored candidates.
+When the service carries the planner's scored grid on its plans (``plan_candidates``;
+``serve --foxglove`` and ``demo --foxglove`` ask for FAN_CANDIDATES of them), the scene
+draws them as a fan of segments from the vehicle, coloured by score (:func:`candidate_colors`),
+under the chosen heading's arrow.
 
 Callbacks only enqueue; one thread of the view builds and logs the messages (the scene
 at most every SCENE_PERIOD s, and again every REFRESH_PERIOD s with the latest fixes
@@ -62,8 +65,8 @@ import numpy as np
 from robustloc.bridges import keys
 from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME, local_to_geodetic
 from robustloc.bridges.messages import Diagnostics, Estimate, Plan
-from robustloc.errors import ConfigError, RobustlocError
-from robustloc.graphs.criteria import covariance_criteria
+from robustloc.errors import ConfigError, InputError, RobustlocError
+from robustloc.graphs.criteria import covariance_criteria, parse_criterion
 from robustloc.service.export import yaw_quaternion
 
 log = logging.getLogger(__name__)
@@ -82,6 +85,11 @@ MAX_PATH = 5000         # points kept per path (oldest dropped)
 MAX_QUEUE = 1024        # inputs waiting for the view's thread; beyond it an input is dropped and counted
 ELLIPSE_SIGMA = 3.0     # the covariance ellipse drawn: this many standard deviations
 HEALTH_PERIOD = 2.0     # s between health polls of ``robustloc view``
+#: plan_candidates a view asks the service for when the config leaves it 0 (every 5 deg of the grid)
+FAN_CANDIDATES = 72
+#: the candidates' colour scale, worst to best (viridis' ends and middle), linear between stops
+FAN_COLORS = ((0.267, 0.005, 0.329), (0.128, 0.567, 0.551), (0.993, 0.906, 0.144))
+FAN_UNDEFINED = (0.5, 0.5, 0.5)   # a candidate whose score is undefined (null)
 
 #: JSON Schema of ``/robustloc/metrics`` (one message per estimate)
 METRICS_SCHEMA = {
@@ -108,6 +116,34 @@ def covariance_ellipse(center: Any, cov: Any, n_sigma: float = ELLIPSE_SIGMA, n:
     t = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
     pts = v @ (np.sqrt(np.maximum(w, 0.0))[:, None] * n_sigma * np.vstack([np.cos(t), np.sin(t)]))
     return np.asarray(center, dtype=float)[None, :] + pts.T
+
+
+def candidate_colors(scores: Any, criterion: str, chosen: float) -> list[tuple[float, float, float]]:
+    """(r, g, b) per candidate score (None: undefined, grey): linear in the score from
+    the worst (FAN_COLORS[0]) to the best (FAN_COLORS[-1]) of the grid. Which end is best:
+    the ``criterion``'s (graphs.criteria: maximised or minimised), or, for a label that
+    names none, the end nearer ``chosen``, the chosen heading's score."""
+    vals = [v for v in scores if v is not None]
+    if not vals:
+        return [FAN_UNDEFINED] * len(scores)
+    lo, hi = min(vals), max(vals)
+    try:
+        best_high = parse_criterion(criterion).maximise
+    except InputError:
+        best_high = abs(chosen - hi) <= abs(chosen - lo)
+    span = hi - lo
+    out = []
+    for v in scores:
+        if v is None:
+            out.append(FAN_UNDEFINED)
+            continue
+        t = 1.0 if span == 0 else (v - lo) / span
+        t = t if best_high else 1.0 - t
+        x = t * (len(FAN_COLORS) - 1)
+        i = min(int(x), len(FAN_COLORS) - 2)
+        f = x - i
+        out.append(tuple(a + f * (b - a) for a, b in zip(FAN_COLORS[i], FAN_COLORS[i + 1])))
+    return out
 
 
 def parse_home(text: str) -> tuple[float, float, float]:
@@ -482,6 +518,16 @@ class FoxgloveView:
                                                         head_diameter=0.5 * s, color=color(1.0, 0.6, 0.1))],
                                spheres=[sphere(tx, ty, color(1.0, 0.6, 0.1), 0.5)],
                                texts=[text(tx, ty, f"{plan.criterion} {plan.score:.3g}", color(1.0, 0.6, 0.1))]))
+            if plan.candidates:   # the scored grid: a segment per heading, coloured by its score
+                pts, cols = [], []
+                for h, c in zip(plan.candidates, candidate_colors(plan.candidate_scores, plan.criterion, plan.score)):
+                    pts += [m.Point3(x=float(x), y=float(y), z=0.0),
+                            m.Point3(x=float(x + 0.8 * length * math.cos(h)), y=float(y + 0.8 * length * math.sin(h)),
+                                     z=0.0)]
+                    cols += [color(*c), color(*c)]
+                ents.append(entity(f"vehicle-{v}/candidates", lines=[m.LinePrimitive(
+                    type=m.LinePrimitiveLineType.LineList, pose=pose(0, 0), thickness=2.0, scale_invariant=True,
+                    points=pts, colors=cols)]))
         est = self._estimate
         if est is not None and est.source is not None:
             prims: dict[str, list] = {"spheres": [sphere(*est.source, color(0.1, 0.85, 0.3))],

@@ -25,6 +25,8 @@ SAMPLES = [
                 last_rejections=(Rejection("robustloc/1/camera", "no_blob", 1.5),), component="vision-bridge/1",
                 time=9.0),
     Diagnostics(counters={}),
+    Plan(vehicle=2, step=5, heading=-0.5, target=(0.0, 0.01, 0.0), criterion="posterior-d", score=0.5,
+         candidates=(-2.0, 0.0, 2.0), candidate_scores=(0.7, None, 0.5)),
 ]
 
 
@@ -99,6 +101,14 @@ def test_non_finite_rejected_at_construction():
         Estimate(step=1, time=0.0, source=(0.0, float("inf")), source_cov=((1, 0), (0, 1)))
     with pytest.raises(MessageError, match=r"target\[2\]"):
         Plan(vehicle=1, step=1, heading=0.0, target=(0.0, 0.0, float("nan")), criterion="D", score=1.0)
+    with pytest.raises(MessageError, match=r"candidate_scores\[1\]"):
+        Plan(vehicle=1, step=1, heading=0.0, target=(0.0, 0.0, 0.0), criterion="D", score=1.0,
+             candidates=(0.0, 1.0), candidate_scores=(1.0, float("inf")))
+    with pytest.raises(MessageError, match="2 values for 1 candidates"):
+        Plan(vehicle=1, step=1, heading=0.0, target=(0.0, 0.0, 0.0), criterion="D", score=1.0,
+             candidates=(0.0,), candidate_scores=(1.0, 2.0))
+    # without candidates the wire is the one older readers know
+    assert "candidates" not in json.loads(SAMPLES[4].to_bytes())
     with pytest.raises(MessageError, match="source_cov"):
         Estimate(step=1, time=0.0, source=(0.0, 1.0), source_cov=None, observable=True)
     with pytest.raises(MessageError, match="counters"):

@@ -34,10 +34,12 @@ from robustloc.bridges import keys
 from robustloc.bridges.camera import Equirectangular360
 from robustloc.bridges.frames import FrameMeta, encode_frame
 from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME, local_to_geodetic
-from robustloc.bridges.messages import Estimate
+from robustloc.bridges.messages import Estimate, Plan
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.demo import DemoOptions, run_demo_mission
 from robustloc.errors import ConfigError
+from robustloc.graphs.criteria import parse_criterion
+from robustloc.graphs.planner import candidate_headings
 from robustloc.service import foxglove as fx
 from robustloc.service.daemon import Service
 from robustloc.sim.render import render_frame
@@ -153,7 +155,7 @@ def _validate(obj: dict, name: str) -> None:
 
 
 def test_serve_hook_streams_every_channel_with_payloads_that_decode(tmp_path):
-    m = Mission(tmp_path, steps=8)
+    m = Mission(tmp_path, steps=8, plan_candidates=fx.FAN_CANDIDATES)   # as serve --foxglove sets it
     view = fx.FoxgloveView(0, record=tmp_path / "live.mcap")
     client = None
     try:
@@ -232,6 +234,23 @@ def test_serve_hook_streams_every_channel_with_payloads_that_decode(tmp_path):
     believed = ents["vehicle-1/believed"]["lines"][0]["points"]
     assert (believed[-1].get("x", 0.0), believed[-1].get("y", 0.0)) == pytest.approx(last.poses[1][:2], abs=1e-12)
     assert len(ents["vehicle-1/true"]["lines"][0]["points"]) > 5
+    # the candidates of the last plan: every 5th heading of the 360-grid, a segment each from the
+    # vehicle, the best-scored (by the criterion used) in the scale's best colour, the worst in its worst
+    plan = m.plans[-1]
+    assert Plan.from_dict(client.latest(fx.RAW["plan"])) == plan
+    assert np.array_equal(plan.candidates, candidate_headings(360)[::5]) and len(plan.candidate_scores) == 72
+    sign = -1.0 if parse_criterion(plan.criterion).maximise else 1.0   # sign * score: the lower the better
+    scores = sign * np.array([np.nan if v is None else v for v in plan.candidate_scores])
+    assert np.isfinite(scores).sum() > 36
+    fan = ents["vehicle-1/candidates"]["lines"][0]
+    pts = np.array([[p.get("x", 0.0), p.get("y", 0.0)] for p in fan["points"]])
+    assert pts.shape == (144, 2) and fan.get("type") == "LINE_LIST"
+    assert pts[0::2] == pytest.approx(np.tile(last.poses[1][:2], (72, 1)), abs=1e-12)
+    ray = pts[1::2] - pts[0::2]
+    assert np.arctan2(ray[:, 1], ray[:, 0]) == pytest.approx(np.array(plan.candidates), abs=1e-9)
+    cols = np.array([[c.get("r", 0.0), c.get("g", 0.0), c.get("b", 0.0)] for c in fan["colors"][0::2]])
+    assert cols[np.nanargmin(scores)] == pytest.approx(fx.FAN_COLORS[-1], abs=1e-6)
+    assert cols[np.nanargmax(scores)] == pytest.approx(fx.FAN_COLORS[0], abs=1e-6)
     tf = client.latest(fx.TF)["transforms"][0]
     assert (tf["parent_frame_id"], tf["child_frame_id"]) == (fx.DISPLAY_FRAME, fx.WORLD_FRAME)
 

@@ -13,6 +13,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from robustloc.bridges.messages import Bearing
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import EstimatorConfig
+from robustloc.graphs.guard import NO_GUARD
 from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient
 from robustloc.graphs.policy import (
     BASELINES,
@@ -84,6 +85,31 @@ def test_fallbacks_before_an_estimate_is_usable():
     assert d.mode == "fallback-identification" and d.used == "identification-d"
     plain = next_heading(_know(), parse_rule("identification-d", guard=False))
     assert d.heading == plain.heading
+
+
+def test_a_planned_decision_carries_the_planners_scored_grid():
+    """The decision exposes the grid and the scores the planner computed (no other work):
+    the chosen heading is the grid's best where nothing else decides (unguarded, no
+    refinement), and fallbacks and baselines carry none."""
+    from robustloc.graphs.planner import PlannerState, candidate_headings, plan_heading
+
+    k = _know(joint_cov=np.diag([1e-6, 1e-6, 0.04, 0.04]))
+    for name in ("identification-d", "posterior-d", "uncertainty-e"):
+        rule = parse_rule(name, guard=False, candidates=90, refine=False)
+        d = next_heading(k, rule)
+        assert d.mode == "plan" and d.candidates.shape == d.candidate_scores.shape == (90,)
+        assert np.array_equal(d.candidates, candidate_headings(90))
+        state = PlannerState(k.positions, k.azimuths, k.source, k.current, k.step, k.motion, k.bearing_std,
+                             k.model_sigma, k.joint_cov if rule.needs_joint else None)
+        res = plan_heading(state, rule.criterion, candidates=90, refine=False, guard=NO_GUARD)
+        assert np.array_equal(d.candidate_scores, res.scores)
+        assert d.heading == pytest.approx(float(d.candidates[rule.criterion.best_index(d.candidate_scores)]))
+        assert d.score == float(d.candidate_scores[rule.criterion.best_index(d.candidate_scores)])
+    # refined: the grid is the same, the choice at least as good as its best
+    refined = next_heading(k, parse_rule("posterior-d", guard=False, candidates=90))
+    assert refined.score <= float(np.nanmin(refined.candidate_scores))
+    assert next_heading(_know(source=None), "posterior-d").candidates is None
+    assert next_heading(k, "straight").candidates is None
 
 
 def test_identification_is_never_guarded_and_the_guard_binds_the_others():
