@@ -27,6 +27,7 @@ from robustloc.service.daemon import Service
 from robustloc.service.export import replay_journal, sigma_max
 from robustloc.service.foxglove import FAN_CANDIDATES, add_foxglove_arguments, health_text, run_view, view_from_args
 from robustloc.service.foxglove import layout as foxglove_layout
+from robustloc.service.foxglove import subscribe as subscribe_view
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +131,8 @@ def run_serve(args: argparse.Namespace) -> int:
             view.start()
             svc.add_listener(view.publish)
         with svc:
+            # the vehicles' camera frames, for the view only (the service's estimator never reads them)
+            subs = [] if view is None else subscribe_view(view, svc.session, config.prefix, service=False, truth=False)
             print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
                   f"criterion {config.criterion}, journal {config.journal}; "
                   f"zenoh {svc.zenoh_where}" + ("" if view is None else f"; foxglove {view.where}"), flush=True)
@@ -159,6 +162,8 @@ def run_serve(args: argparse.Namespace) -> int:
                         if view is not None:
                             view.log_line("warning", report)
             sdnotify.notify("STOPPING=1")
+            for sub in subs:
+                sub.undeclare()
     finally:
         if view is not None:
             view.close()

@@ -567,15 +567,18 @@ class _Subscriptions:
             self.view._subscribed[channel.topic] = max(self.view._subscribed.get(channel.topic, 0) - 1, 0)
 
 
-def subscribe(view: FoxgloveView, session: Any, prefix: str, service: bool = True) -> list[Any]:
-    """Feed ``view`` from Zenoh: the truth records and camera frames of ``prefix`` and, with
-    ``service``, the service's estimate, plan and diagnostics (AdvancedSubscribers: the
-    latest of each at once from the service's cache). The handles, to undeclare."""
+def subscribe(view: FoxgloveView, session: Any, prefix: str, service: bool = True, truth: bool = True) -> list[Any]:
+    """Feed ``view`` from Zenoh: the camera frames of every vehicle of ``prefix``
+    (``<prefix>/*/camera``, what the SITL's camera and the vision bridge's source publish),
+    with ``truth`` the truth records and, with ``service``, the service's estimate, plan and
+    diagnostics (AdvancedSubscribers: the latest of each at once from the service's cache).
+    The handles, to undeclare."""
     import zenoh.ext
 
-    subs = [session.declare_subscriber(keys.sim_truth(prefix), lambda s: view.truth(s.payload.to_bytes())),
-            session.declare_subscriber(f"{keys.check_prefix(prefix)}/*/camera",
+    subs = [session.declare_subscriber(f"{keys.check_prefix(prefix)}/*/camera",
                                        lambda s: view.camera(s.payload.to_bytes()))]
+    if truth:
+        subs.append(session.declare_subscriber(keys.sim_truth(prefix), lambda s: view.truth(s.payload.to_bytes())))
     if service:
         for topic in RAW:
             key = {"estimate": keys.estimate, "plan": keys.plan, "diagnostics": keys.diagnostics}[topic](prefix)

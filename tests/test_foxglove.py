@@ -360,17 +360,33 @@ def test_shipped_layout_is_current_and_names_the_views_topics():
         assert field in fx.METRICS_SCHEMA["properties"] and f"{fx.METRICS}.{field}" in text
 
 
-def test_serve_with_foxglove_flag_logs_its_waiting_lines_to_the_view(tmp_path):
+def _serve(tmp_path, endpoint: str, *flags: str) -> tuple[subprocess.Popen, str]:
+    """``robustloc serve`` listening on ``endpoint``, and its first output line."""
+    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--zenoh-listen", endpoint,
+                             "--journal", str(tmp_path / f"j{free_port()}.db"), *flags],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return proc, proc.stdout.readline()
+
+
+def _stop(proc: subprocess.Popen) -> str:
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0 and "robustloc serve: stopped cleanly" in out, out
+    return out
+
+
+def test_serve_with_foxglove_flag_logs_its_waiting_lines_and_forwards_camera_frames(tmp_path):
     """``robustloc serve --foxglove 0`` as an operator starts it: the WebSocket it prints
     serves the channels, the serve loop's "waiting for the heartbeat" line reaches the
-    Log channel, and SIGTERM stops both cleanly."""
+    Log channel, a vehicle's camera frames (``<prefix>/<id>/camera``, as the SITL
+    publishes them) arrive as CompressedImage, and SIGTERM stops both cleanly. Without
+    --foxglove the daemon does not subscribe to the frames at all."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--zenoh-listen", endpoint,
-                             "--journal", str(tmp_path / "j.db"), "--foxglove", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rng = np.random.default_rng(1)
+    frame = encode_frame(render_frame(-1.0, CAMERA, rng), FrameMeta(time=2.0, vehicle=2, camera=CAMERA, seq=4))
+    proc, first = _serve(tmp_path, endpoint, "--foxglove", "0")
     client = None
     try:
-        first = proc.stdout.readline()
         port = re.search(r"foxglove ws://127\.0\.0\.1:(\d+)", first)
         assert port, first
         client = WsClient(int(port[1]))
@@ -380,12 +396,40 @@ def test_serve_with_foxglove_flag_logs_its_waiting_lines_to_the_view(tmp_path):
                        for _t, msg in list(client.messages[fx.LOG]))
         assert wait_until(waiting_logged, 30, 0.1), client.topics()
         assert {fx.SCENE, fx.METRICS, fx.LOG} <= client.topics()
+        with open_session(ZenohSettings(connect=(endpoint,))) as vehicle:
+            camera = vehicle.declare_publisher(keys.camera("robustloc", 2))
+            topic = fx.vehicle_topic(2, "camera")
+
+            def received():   # the channel is advertised at the first frame, then subscribed
+                camera.put(frame)
+                return bool(client.messages[topic])
+            assert wait_until(received, 30, 0.05), (client.topics(), client.errors)
+            assert camera.matching_status.matching
+            camera.undeclare()
     finally:
         if client is not None:
             client.close()
-        proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=30)
-    assert proc.returncode == 0 and "robustloc serve: stopped cleanly" in out, out
+        _stop(proc)
+    assert not client.errors, client.errors
+    img = client.latest(topic)
+    assert img["format"] in ("jpeg", "png") and img["frame_id"] == "vehicle-2/camera"
+    pixels = cv2.imdecode(np.frombuffer(base64.b64decode(img["data"]), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert pixels is not None and pixels.shape[:2] == (CAMERA.height, CAMERA.width)
+
+    # no view, no subscription: once the daemon's bearing subscriber is seen, no camera one is
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc, first = _serve(tmp_path, endpoint)
+    try:
+        assert first.startswith("robustloc serve:"), first
+        with open_session(ZenohSettings(connect=(endpoint,))) as vehicle:
+            bearing = vehicle.declare_publisher(keys.bearing("robustloc", 2))
+            camera = vehicle.declare_publisher(keys.camera("robustloc", 2))
+            assert wait_until(lambda: bearing.matching_status.matching, 20)
+            assert not camera.matching_status.matching
+            bearing.undeclare()
+            camera.undeclare()
+    finally:
+        _stop(proc)
 
 
 def test_demo_feeds_the_view_the_truth_and_the_camera(tmp_path):
