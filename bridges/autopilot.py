@@ -7,9 +7,10 @@ y east, m; angles rad.
 
 Commands: :class:`SetMode` (``MAV_CMD_DO_SET_MODE`` in a COMMAND_LONG, custom mode),
 :class:`Arm` (``MAV_CMD_COMPONENT_ARM_DISARM``), :class:`GoTo`
-(``SET_POSITION_TARGET_LOCAL_NED``, type_mask 3580: position only).
+(``SET_POSITION_TARGET_LOCAL_NED``, type_mask 3580: position only), :class:`RequestMessage`
+(``MAV_CMD_REQUEST_MESSAGE``).
 Telemetry: :class:`Heartbeat`, :class:`LocalPosition`, :class:`Attitude`,
-:class:`CommandAck`, :class:`SystemTime`, :class:`StatusText`.
+:class:`CommandAck`, :class:`SystemTime`, :class:`StatusText`, :class:`GlobalOrigin`.
 """
 
 from __future__ import annotations
@@ -67,7 +68,15 @@ class GoTo:
     time_boot_ms: int = 0
 
 
-Command = SetMode | Arm | GoTo
+@dataclass(frozen=True)
+class RequestMessage:
+    """Ask for one message by id (``MAV_CMD_REQUEST_MESSAGE``, param1; e.g. 49,
+    GPS_GLOBAL_ORIGIN): ArduPilot acks the command and sends the message once."""
+
+    msg_id: int
+
+
+Command = SetMode | Arm | GoTo | RequestMessage
 
 
 def encode(mav: M.MAVLink, vehicle: int, cmd: Command) -> Any:
@@ -82,6 +91,8 @@ def encode(mav: M.MAVLink, vehicle: int, cmd: Command) -> Any:
         return mav.set_position_target_local_ned_encode(int(cmd.time_boot_ms) & 0xFFFFFFFF, vehicle, 1,
                                                         M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK, cmd.x, cmd.y,
                                                         0.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    if isinstance(cmd, RequestMessage):
+        return mav.command_long_encode(vehicle, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, cmd.msg_id, 0, 0, 0, 0, 0, 0)
     raise TypeError(f"not an autopilot command: {cmd!r}")
 
 
@@ -133,7 +144,17 @@ class StatusText:
     text: str
 
 
-Telemetry = Heartbeat | LocalPosition | Attitude | CommandAck | SystemTime | StatusText
+@dataclass(frozen=True)
+class GlobalOrigin:
+    """The EKF origin, the geodetic point of LOCAL_NED's (0, 0, 0) (GPS_GLOBAL_ORIGIN):
+    ``lat``, ``lon`` degrees WGS84, ``alt`` m AMSL."""
+
+    lat: float
+    lon: float
+    alt: float
+
+
+Telemetry = Heartbeat | LocalPosition | Attitude | CommandAck | SystemTime | StatusText | GlobalOrigin
 
 
 def decode(msg: Any) -> Telemetry | None:
@@ -150,6 +171,8 @@ def decode(msg: Any) -> Telemetry | None:
         return CommandAck(int(msg.command), int(msg.result))
     if kind == "SYSTEM_TIME":
         return SystemTime(msg.time_unix_usec / 1e6, msg.time_boot_ms / 1000.0)
+    if kind == "GPS_GLOBAL_ORIGIN":   # degE7, degE7, mm
+        return GlobalOrigin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude / 1000.0)
     if kind == "STATUSTEXT":
         text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
         return StatusText(text.rstrip("\x00"))

@@ -228,7 +228,9 @@ class Estimate(_Message):
     poses: {vehicle: (x m, y m, theta rad)} world frame. criterion / criterion_value: name
     and value of the design criterion at this step (value None if not computed).
     observable: source constrained by the measurements; reason: why not (or "").
-    timings: {stage: milliseconds} (``update_ms``, ``plan_ms``, ...).
+    timings: {stage: milliseconds} (``update_ms``, ``plan_ms``, ...). origin: (lat deg, lon
+    deg, alt m AMSL) of the world frame's (0, 0), the vehicles' EKF origin (GPS_GLOBAL_ORIGIN),
+    or None while none is known.
     """
 
     TYPE: ClassVar[str] = "estimate"
@@ -243,10 +245,15 @@ class Estimate(_Message):
     observable: bool = True
     reason: str = ""
     timings: Mapping[str, float] = field(default_factory=dict)
+    origin: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         k = self.TYPE
         object.__setattr__(self, "step", _int(self.step, k, "step"))
+        if self.origin is not None:
+            object.__setattr__(self, "origin", _vector(self.origin, 3, k, "origin"))
+            if not (-90.0 <= self.origin[0] <= 90.0 and -180.0 <= self.origin[1] <= 180.0):
+                raise _fail(k, "origin", f"must be (lat, lon, alt) in degrees and m, got {self.origin}")
         object.__setattr__(self, "time", _float(self.time, k, "time"))
         object.__setattr__(self, "observable", _bool(self.observable, k, "observable"))
         if self.source is not None:
@@ -286,6 +293,7 @@ class Estimate(_Message):
             "poses": {str(v): list(p) for v, p in self.poses.items()},
             "criterion": self.criterion, "criterion_value": self.criterion_value,
             "observable": self.observable, "reason": self.reason, "timings": dict(self.timings),
+            "origin": None if self.origin is None else list(self.origin),
         }
 
     @classmethod
@@ -296,7 +304,7 @@ class Estimate(_Message):
             source=obj.get("source"), source_cov=obj.get("source_cov"),
             poses=obj.get("poses") or {}, criterion=obj.get("criterion", ""),
             criterion_value=obj.get("criterion_value"), observable=_require(obj, k, "observable"),
-            reason=obj.get("reason", ""), timings=obj.get("timings") or {},
+            reason=obj.get("reason", ""), timings=obj.get("timings") or {}, origin=obj.get("origin"),
         )
 
 

@@ -309,11 +309,20 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             return
         plan_scores = [p.score for p in self.last_plan.values()]
         est = estimate_message(snap, time.time(), criterion=self.config.criterion,
-                               criterion_value=plan_scores[-1] if plan_scores else None, timings=dict(self.timings))
+                               criterion_value=plan_scores[-1] if plan_scores else None, timings=dict(self.timings),
+                               origin=self.world_origin())
         self.out.publish("estimate", est.to_bytes())
 
+    def world_origin(self) -> tuple[float, float, float] | None:
+        """The geodetic point (lat deg, lon deg, alt m) of the world frame's (0, 0): the EKF
+        origin of the first configured vehicle that sent one (the vehicles share one local
+        frame), None before any has."""
+        return next((vs.origin for vs in self.vehicles.values() if vs.origin is not None), None)
+
     def tick(self, now: float) -> None:
-        """Periodic work: heartbeat loss, command retries, arrival and bearing timeouts."""
+        """Periodic work: heartbeat loss, command retries, arrival and bearing timeouts, the
+        vehicles' EKF origins."""
+        self.ask_origins(now)
         for vs in self.vehicles.values():
             if vs.hb_wall is not None and vs.link not in (Link.LOST, Link.REBOOTED) and \
                     now - vs.hb_wall > self.config.heartbeat_timeout:

@@ -168,8 +168,9 @@ def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--foxglove-record", metavar="FILE.mcap",
                    help="also record the view's channels to this MCAP file (must not exist), to play back in Foxglove")
     g.add_argument("--foxglove-home", metavar="LAT,LON[,ALT]",
-                   help="geodetic origin of the local frame, for the map's LocationFix "
-                        "(default ArduPilot SITL's home, %s)" % ",".join(map(str, ARDUPILOT_SITL_HOME)))
+                   help="geodetic origin of the local frame, for the map's LocationFix (default: the vehicles' "
+                        "EKF origin, GPS_GLOBAL_ORIGIN, as the estimate carries it; before one is known "
+                        "ArduPilot SITL's home, %s)" % ",".join(map(str, ARDUPILOT_SITL_HOME)))
 
 
 def view_from_args(args: argparse.Namespace, name: str = "robustloc") -> FoxgloveView | None:
@@ -177,7 +178,7 @@ def view_from_args(args: argparse.Namespace, name: str = "robustloc") -> Foxglov
     --foxglove or --foxglove-record."""
     if getattr(args, "foxglove", None) is None and getattr(args, "foxglove_record", None) is None:
         return None
-    home = ARDUPILOT_SITL_HOME if args.foxglove_home is None else parse_home(args.foxglove_home)
+    home = None if args.foxglove_home is None else parse_home(args.foxglove_home)
     return FoxgloveView(args.foxglove, args.foxglove_host, home, name=name, record=args.foxglove_record)
 
 
@@ -189,10 +190,11 @@ class FoxgloveView:
     """The Foxglove WebSocket server and its channels (see the module docstring).
     ``port`` 0 takes any free port (:attr:`port` says which), None: no server.
     ``record``: also write every channel to this MCAP file (it must not exist), which
-    Foxglove plays back with the same layout. A context manager."""
+    Foxglove plays back with the same layout. ``home``: the map's origin (lat deg, lon deg,
+    alt m), None: the estimates' (:attr:`home`). A context manager."""
 
     def __init__(self, port: int | None, host: str = "127.0.0.1",
-                 home: tuple[float, float, float] = ARDUPILOT_SITL_HOME, name: str = "robustloc",
+                 home: tuple[float, float, float] | None = None, name: str = "robustloc",
                  record: str | Path | None = None) -> None:
         if port is not None and (isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535):
             raise ConfigError(f"--foxglove must be a TCP port 0..65535, got {port!r}")
@@ -202,7 +204,8 @@ class FoxgloveView:
         if self.record is not None and (self.record.exists() or not self.record.parent.is_dir()):
             why = "exists" if self.record.exists() else "is in a folder that does not exist"
             raise ConfigError(f"--foxglove-record {self.record} {why}")
-        self.host, self.requested_port, self.home, self.name = host, port, tuple(home), name
+        self.host, self.requested_port, self.name = host, port, name
+        self.home_override = None if home is None else tuple(home)
         self._mcap = None
         self._lock = threading.Lock()
         self._subscribed: dict[str, int] = {}   # topic -> WebSocket clients subscribed
@@ -280,6 +283,16 @@ class FoxgloveView:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    @property
+    def home(self) -> tuple[float, float, float]:
+        """The geodetic origin (lat deg, lon deg, alt m) the fixes go through: ``home`` as
+        given (--foxglove-home), else the latest estimate's origin (the vehicles' EKF
+        origin, GPS_GLOBAL_ORIGIN), else ArduPilot SITL's home."""
+        if self.home_override is not None:
+            return self.home_override
+        est = self._estimate
+        return est.origin if est is not None and est.origin is not None else ARDUPILOT_SITL_HOME
 
     def has_subscriber(self, topic: str) -> bool:
         """A WebSocket client subscribes to ``topic`` (the server has taken the subscription)."""
@@ -395,16 +408,19 @@ class FoxgloveView:
     def _fix(self, vehicle: int, what: str, north: float, east: float, wall: float) -> None:
         m = self._fx.messages
         self._last_fix[(vehicle, what)] = (north, east)
-        lat, lon = local_to_geodetic(north, east, self.home[0], self.home[1])
+        home = self.home
+        lat, lon = local_to_geodetic(north, east, home[0], home[1])
         self._channel(vehicle_topic(vehicle, what), "fix").log(
             m.LocationFix(timestamp=m.Timestamp.from_epoch_secs(wall), frame_id=f"vehicle-{vehicle}",
-                          latitude=lat, longitude=lon, altitude=self.home[2]), log_time=_ns(wall))
+                          latitude=lat, longitude=lon, altitude=home[2]), log_time=_ns(wall))
 
     def _on_estimate(self, est: Estimate, wall: float) -> None:
         old = self._estimate
         if old is not None and old.observable != est.observable:
             self._log("info" if est.observable else "warning",
                       "source observable" if est.observable else f"source not observable: {est.reason}", wall)
+        if est.origin is not None and (old is None or old.origin != est.origin) and self.home_override is None:
+            self._log("info", "map origin: the vehicles' EKF origin %.7f, %.7f, %.1f m" % est.origin, wall)
         self._estimate = est
         for v, pose in est.poses.items():
             path = self._believed.setdefault(v, deque(maxlen=MAX_PATH))

@@ -49,9 +49,11 @@ from robustloc.bridges.autopilot import (
     Arm,
     Attitude,
     CommandAck,
+    GlobalOrigin,
     GoTo,
     Heartbeat,
     LocalPosition,
+    RequestMessage,
     SetMode,
     StatusText,
     SystemTime,
@@ -66,6 +68,9 @@ MAX_COORDINATE = 1e7    # m: |x|, |y| of LOCAL_POSITION_NED beyond this are impl
 MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (while the link is up)
 REBOOT_CONFIRM = 2.0    # s wall of telemetry only behind the newest sample before it counts as a reboot
 REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered burst is neither)
+#: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
+#: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
+ORIGIN_REQUESTS = 5
 
 
 class Link(enum.StrEnum):
@@ -139,6 +144,9 @@ class VehicleState:
     commanded: bool = False          # the service has had it ready (GUIDED, armed) since it started
     back_wall: float | None = None   # wall when its heartbeat last came back after a loss
     unix_offset: float | None = None  # s: Unix time - boot time, from its SYSTEM_TIME
+    origin: tuple[float, float, float] | None = None   # its EKF origin (lat deg, lon deg, alt m), GPS_GLOBAL_ORIGIN
+    origin_wall: float | None = None  # wall of its first heartbeat, then of the last request for the origin
+    origin_requests: int = 0
     unmapped: list = field(default_factory=list)   # Unix-stamped Bearings before the first SYSTEM_TIME
     bearings_used: int = 0           # its bearings the estimator took (its first look is one)
     steps: int = 0
@@ -215,6 +223,7 @@ class VehicleState:
             "steps": self.steps, "target": self.target, "heading": self.heading,
             "position": list(self.telemetry[-1][1:]) if self.telemetry else None,
             "poses": len(self.pose_times) if self.pose_times is not None else 0,
+            "origin": None if self.origin is None else list(self.origin),
         }
 
 
@@ -244,8 +253,12 @@ class VehicleControl:
                 vs.yaw = tm.yaw
             else:
                 self.reject("mavlink", f"vehicle {vehicle} ATTITUDE yaw {tm.yaw!r} out of range", publish=False)
+        elif isinstance(tm, GlobalOrigin):
+            self._on_origin(vs, tm)
         elif isinstance(tm, CommandAck):
-            if not tm.accepted:
+            if tm.command == M.MAV_CMD_REQUEST_MESSAGE:   # our request for the origin: the message says
+                self.counters[f"vehicle.request_message_{'accepted' if tm.accepted else 'refused'}"] += 1
+            elif not tm.accepted:
                 self.reject("mavlink", f"vehicle {vehicle} refused command {tm.command}: result {tm.result}")
         elif isinstance(tm, SystemTime):
             if tm.unix > 0 and math.isfinite(tm.unix):
@@ -261,11 +274,41 @@ class VehicleControl:
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
 
+    def _on_origin(self, vs: VehicleState, o: GlobalOrigin) -> None:
+        """GPS_GLOBAL_ORIGIN: the geodetic point of the vehicle's LOCAL_NED origin."""
+        if not (math.isfinite(o.alt) and -90.0 <= o.lat <= 90.0 and -180.0 <= o.lon <= 180.0):
+            self.reject("mavlink", f"vehicle {vs.vehicle} GPS_GLOBAL_ORIGIN ({o.lat}, {o.lon}, {o.alt}) out of range",
+                        publish=False)
+            return
+        origin = (o.lat, o.lon, o.alt)
+        if origin != vs.origin:
+            log.info("vehicle %d EKF origin: %.7f, %.7f, %.1f m", vs.vehicle, *origin)
+            vs.origin = origin
+
+    def ask_origins(self, now: float) -> None:
+        """Request GPS_GLOBAL_ORIGIN (MAV_CMD_REQUEST_MESSAGE 49) of each vehicle heard for
+        ``command_retry`` s without it, at most ORIGIN_REQUESTS times (the announcement at
+        its boot may have gone before the service listened); only of a vehicle the service
+        may command (its link configuring or ready, its clock seen to go on, not an
+        operator's; never a rebooted one)."""
+        for vs in self.vehicles.values():
+            if vs.origin is not None or vs.origin_wall is None or vs.origin_requests >= ORIGIN_REQUESTS \
+                    or vs.link not in (Link.CONFIGURING, Link.READY) or vs.control != Control.SERVICE \
+                    or not vs.clock_checked \
+                    or now - vs.origin_wall < self.config.command_retry:
+                continue
+            vs.origin_wall, vs.origin_requests = now, vs.origin_requests + 1
+            self.counters["command.request_origin"] += 1
+            self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle,
+                                                       RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)))
+
     def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float) -> None:
         if not hb.from_autopilot:
             return
         vehicle = vs.vehicle
         vs.hb_wall = now
+        if vs.origin_wall is None:
+            vs.origin_wall = now
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed

@@ -17,6 +17,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.models import BEARING_NOISE_KINDS
 from robustloc.sim.ardupilot import FailsafeAction, Mode
@@ -73,6 +74,10 @@ def default_params(scenario: Scenario, vehicle: int) -> list[Param]:
         Param("SIM_BRG_OUTL", scenario.outlier_rate, _REAL32, 0.0, 0.999, "fraction of bearings uniformly wrong"),
         Param("SIM_BRG_RATE", 0.0, _REAL32, 0.0, 50.0,
               "Hz, bearings while stationary (0 = only when armed and on arrival)"),
+        # ArduPilot SITL's start location, the EKF origin of LOCAL_NED (read at boot)
+        Param("SIM_OPOS_LAT", ARDUPILOT_SITL_HOME[0], _REAL32, -90.0, 90.0, "deg, EKF origin latitude (at boot)"),
+        Param("SIM_OPOS_LNG", ARDUPILOT_SITL_HOME[1], _REAL32, -180.0, 180.0, "deg, EKF origin longitude (at boot)"),
+        Param("SIM_OPOS_ALT", ARDUPILOT_SITL_HOME[2], _REAL32, -1000.0, 10000.0, "m AMSL, EKF origin altitude (at boot)"),
     ]
 
 

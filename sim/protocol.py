@@ -101,6 +101,7 @@ class Rover(RoverMotion):
         self.gcs_last_seen: float | None = None  # wall s
         self.failsafe_triggered = False
         self.streams = telemetry.Streams(self.params)
+        self.origin = telemetry.DEFAULT_ORIGIN   # the EKF origin (lat deg, lon deg, alt m), set at start
         self._last_stationary_bearing: tuple[int, float] | None = None
 
     # --- outputs -----------------------------------------------------------------------
@@ -167,12 +168,18 @@ class Rover(RoverMotion):
 
     def start(self, wall: float) -> None:
         """Announce the vehicle (banner, first heartbeat, initial truth); its GPS clock starts
-        at the wall's Unix time now (realtime: simulated time follows the wall from here)."""
+        at the wall's Unix time now (realtime: simulated time follows the wall from here).
+        The EKF origin is set from SIM_OPOS_LAT/LNG/ALT (ArduPilot SITL's start location)
+        and announced as ArduPilot does once it has one: HOME_POSITION and GPS_GLOBAL_ORIGIN,
+        once, on every link."""
         self.unix_at_zero_us = int(time.time() * 1e6) - self.time_us
+        self.origin = tuple(float(self.params[n]) for n in ("SIM_OPOS_LAT", "SIM_OPOS_LNG", "SIM_OPOS_ALT"))
         self.text(M.MAV_SEVERITY_INFO, "ArduRover V4.5.7 (robustloc SITL)")
         self.text(M.MAV_SEVERITY_INFO, f"scenario {self.scenario.name}")
         self._truth("start")
         self.service(wall)
+        for msg_id in (M.MAVLINK_MSG_ID_HOME_POSITION, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN):
+            self._send(self._reply_for(msg_id))
 
     def advance(self, dt_us: int, wall: float) -> None:
         """Move simulated time forward by ``dt_us`` (us); drive the current leg while armed."""
@@ -211,7 +218,8 @@ class Rover(RoverMotion):
     def _build(self, name: str) -> Any:
         return telemetry.build(self._mav, name, time_ms=self.time_ms, mode=self.mode, armed=self.armed,
                                failsafe=self.failsafe_triggered, belief=self.belief, heading=self.belief_heading,
-                               velocity=self.velocity, unix_us=self.unix_at_zero_us + self.time_us)
+                               velocity=self.velocity, unix_us=self.unix_at_zero_us + self.time_us,
+                               origin=self.origin)
 
     def _send_position(self) -> None:
         self._send(self._build("LOCAL_POSITION_NED"))
@@ -219,7 +227,8 @@ class Rover(RoverMotion):
 
     def _reply_for(self, msg_id: int) -> Any:
         """The reply to MAV_CMD_REQUEST_MESSAGE ``msg_id``, or None if there is none."""
-        reply = telemetry.requested(self._mav, msg_id, vehicle=self.vehicle, home=self.home)
+        reply = telemetry.requested(self._mav, msg_id, vehicle=self.vehicle, home=self.home, origin=self.origin,
+                                    unix_us=self.unix_at_zero_us + self.time_us)
         name = telemetry.msg_name(msg_id)
         return reply if reply is not None else self._build(name) if name in STREAMABLE else None
 
@@ -405,7 +414,7 @@ class Rover(RoverMotion):
             else:
                 if math.isfinite(p[1]) and int(p[1]) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE:
                     self.set_mode(Mode.GUIDED)
-                ok = self._guided_goto(telemetry.north_east(p[4] * scale, p[5] * scale), wall)
+                ok = self._guided_goto(telemetry.north_east(p[4] * scale, p[5] * scale, self.origin), wall)
                 result = M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED
         elif command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             result = M.MAV_RESULT_ACCEPTED if self.set_mode(Mode.RTL) else M.MAV_RESULT_FAILED
@@ -538,7 +547,7 @@ class Rover(RoverMotion):
         if mask & (_IGNORE_X | _IGNORE_Y) or (mask & _MUST_IGNORE) != _MUST_IGNORE:
             self.text(M.MAV_SEVERITY_WARNING, f"Target type_mask {mask} unsupported, use {POSITION_ONLY_MASK}")
             return
-        self._guided_goto(telemetry.north_east(msg.lat_int * 1e-7, msg.lon_int * 1e-7), wall)
+        self._guided_goto(telemetry.north_east(msg.lat_int * 1e-7, msg.lon_int * 1e-7, self.origin), wall)
 
     def _on_mission_item_int(self, msg: Any, wall: float) -> None:
         """MISSION_ITEM_INT with current = 2: ArduPilot's "guided mode" waypoint (MAVProxy
@@ -547,7 +556,7 @@ class Rover(RoverMotion):
             self._send(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                                     M.MAV_MISSION_UNSUPPORTED, getattr(msg, "mission_type", 0)))
             return
-        ok = self._guided_goto(telemetry.north_east(msg.x * 1e-7, msg.y * 1e-7), wall)
+        ok = self._guided_goto(telemetry.north_east(msg.x * 1e-7, msg.y * 1e-7, self.origin), wall)
         self._send(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                                 M.MAV_MISSION_ACCEPTED if ok else M.MAV_MISSION_ERROR,
                                                 getattr(msg, "mission_type", 0)))

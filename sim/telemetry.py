@@ -4,7 +4,8 @@ Messages report the vehicle as ArduPilot Rover does: HEARTBEAT (mode, armed, fai
 LOCAL_POSITION_NED (m, m/s) and ATTITUDE (yaw, rad) of the dead-reckoned belief in the
 LOCAL_NED plane (x north, y east), GLOBAL_POSITION_INT (degE7, mm, cm/s, cdeg) of the
 same belief about the EKF origin, SYS_STATUS, SYSTEM_TIME, and on request
-AUTOPILOT_VERSION, HOME_POSITION and GPS_GLOBAL_ORIGIN; STATUSTEXT and the refusal of
+AUTOPILOT_VERSION, HOME_POSITION and GPS_GLOBAL_ORIGIN (both also once at boot, when
+the EKF origin is set, as ArduPilot broadcasts them); STATUSTEXT and the refusal of
 MAVLink FTP. ``time_ms`` is ``time_boot_ms``.
 
 :class:`Streams` holds the interval (us) of every streamed message and when it was last
@@ -63,21 +64,33 @@ def system_status(armed: bool, failsafe: bool) -> int:
     return M.MAV_STATE_ACTIVE if armed else M.MAV_STATE_STANDBY
 
 
-def latlon(ne: np.ndarray) -> tuple[float, float]:
-    """(lat, lon) in degrees of a LOCAL_NED position (m) about the EKF origin (flat earth)."""
-    return local_to_geodetic(float(ne[0]), float(ne[1]), ORIGIN_LAT, ORIGIN_LON)
+#: the EKF origin (lat deg, lon deg, alt m AMSL) unless SIM_OPOS_* say otherwise
+DEFAULT_ORIGIN = (ORIGIN_LAT, ORIGIN_LON, ORIGIN_ALT_M)
 
 
-def north_east(lat: float, lon: float) -> np.ndarray:
-    """The LOCAL_NED position (m) of (lat, lon) degrees about the EKF origin: latlon's inverse."""
-    return np.array(geodetic_to_local(lat, lon, ORIGIN_LAT, ORIGIN_LON))
+def latlon(ne: np.ndarray, origin: tuple[float, float, float] = DEFAULT_ORIGIN) -> tuple[float, float]:
+    """(lat, lon) in degrees of a LOCAL_NED position (m) about the EKF ``origin`` (flat earth)."""
+    return local_to_geodetic(float(ne[0]), float(ne[1]), origin[0], origin[1])
+
+
+def north_east(lat: float, lon: float, origin: tuple[float, float, float] = DEFAULT_ORIGIN) -> np.ndarray:
+    """The LOCAL_NED position (m) of (lat, lon) degrees about the EKF ``origin``: latlon's inverse."""
+    return np.array(geodetic_to_local(lat, lon, origin[0], origin[1]))
+
+
+def global_origin(mav: Any, origin: tuple[float, float, float], unix_us: int = 0) -> Any:
+    """GPS_GLOBAL_ORIGIN of the EKF ``origin`` (degE7, mm AMSL; time_usec the GPS clock's
+    Unix time), as ArduPilot sends it once the origin is set and on request."""
+    return mav.gps_global_origin_encode(int(round(origin[0] * 1e7)), int(round(origin[1] * 1e7)),
+                                        int(round(origin[2] * 1000)), int(unix_us))
 
 
 def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsafe: bool, belief: np.ndarray,
-          heading: float, velocity: np.ndarray, unix_us: int = 0) -> Any:
+          heading: float, velocity: np.ndarray, unix_us: int = 0,
+          origin: tuple[float, float, float] = DEFAULT_ORIGIN) -> Any:
     """The streamed message ``name`` (one of STREAMABLE) of the believed pose (m, rad) and
-    velocity (m/s); ``unix_us``: the GPS clock's Unix time for SYSTEM_TIME (0 = none, as
-    ArduPilot before a GPS fix); None for another name."""
+    velocity (m/s) about the EKF ``origin``; ``unix_us``: the GPS clock's Unix time for
+    SYSTEM_TIME (0 = none, as ArduPilot before a GPS fix); None for another name."""
     t = time_ms
     if name == "HEARTBEAT":
         return mav.heartbeat_encode(M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base_mode(mode, armed),
@@ -88,10 +101,10 @@ def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsaf
     if name == "ATTITUDE":
         return mav.attitude_encode(t, 0.0, 0.0, float(heading), 0.0, 0.0, 0.0)
     if name == "GLOBAL_POSITION_INT":
-        lat, lon = latlon(belief)
+        lat, lon = latlon(belief, origin)
         hdg = int(round(math.degrees(heading) * 100)) % 36000
         return mav.global_position_int_encode(t, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                              int(ORIGIN_ALT_M * 1000), 0, int(round(velocity[0] * 100)),
+                                              int(round(origin[2] * 1000)), 0, int(round(velocity[0] * 100)),
                                               int(round(velocity[1] * 100)), 0, hdg)
     if name == "SYS_STATUS":
         sensors = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
@@ -103,28 +116,30 @@ def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsaf
     if name == "SYSTEM_TIME":
         return mav.system_time_encode(int(unix_us), t)
     if name == "GPS_RAW_INT":   # a 3D fix at the believed position, as ArduPilot's SITL GPS reports
-        lat, lon = latlon(belief)
+        lat, lon = latlon(belief, origin)
         speed = float(np.hypot(velocity[0], velocity[1]))
         cog = int(round(math.degrees(heading) * 100)) % 36000
         return mav.gps_raw_int_encode(int(unix_us), M.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
-                                      int(round(lon * 1e7)), int(ORIGIN_ALT_M * 1000), 121, 65535,
+                                      int(round(lon * 1e7)), int(round(origin[2] * 1000)), 121, 65535,
                                       int(round(speed * 100)), cog, 10)
     return None
 
 
-def requested(mav: Any, msg_id: int, *, vehicle: int, home: np.ndarray) -> Any:
-    """A message that is sent only on request (MAV_CMD_REQUEST_MESSAGE): AUTOPILOT_VERSION
-    (ArduRover's firmware number, the SITL's capabilities), HOME_POSITION of ``home`` (m,
-    LOCAL_NED) or GPS_GLOBAL_ORIGIN (the EKF origin); None for any other id."""
+def requested(mav: Any, msg_id: int, *, vehicle: int, home: np.ndarray,
+              origin: tuple[float, float, float] = DEFAULT_ORIGIN, unix_us: int = 0) -> Any:
+    """A message that is not streamed, sent on request (MAV_CMD_REQUEST_MESSAGE):
+    AUTOPILOT_VERSION (ArduRover's firmware number, the SITL's capabilities),
+    HOME_POSITION of ``home`` (m, LOCAL_NED) or GPS_GLOBAL_ORIGIN (the EKF ``origin``);
+    None for any other id."""
     if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
         return mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
                                             vehicle)
     if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
-        lat, lon = latlon(home)
-        return mav.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(ORIGIN_ALT_M * 1000),
+        lat, lon = latlon(home, origin)
+        return mav.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(origin[2] * 1000)),
                                         float(home[0]), float(home[1]), 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
     if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
-        return mav.gps_global_origin_encode(int(ORIGIN_LAT * 1e7), int(ORIGIN_LON * 1e7), int(ORIGIN_ALT_M * 1000))
+        return global_origin(mav, origin, unix_us)
     return None
 
 

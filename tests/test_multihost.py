@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -26,6 +27,7 @@ import zenoh
 from conftest import free_port, journal_mission_state, wait_until
 from test_service import PAPER
 
+from robustloc.bridges import keys
 from robustloc.bridges.messages import Estimate
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.cli import main
@@ -313,3 +315,101 @@ def test_three_hosts_in_network_namespaces_joined_only_through_a_router(tmp_path
     # what the operator read once back is the service's last estimate
     _events, timed = replay_journal(journal)
     assert est["step"] == timed[-1][1].step and est["source"] == [float(c) for c in timed[-1][1].source]
+
+
+def _journaled_bearings(journal: Path) -> int:
+    """Bearings in a journal, read-only beside the service writing it (0 before it exists)."""
+    if not journal.exists():
+        return 0
+    try:
+        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
+            return db.execute("SELECT COUNT(*) FROM events WHERE kind='bearing'").fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
+#: run in a host's namespace: exit 0 once the vehicle's liveliness token is seen (argv[3]
+#: "alive") or no longer seen ("gone") through the session of config file argv[1], 1 on timeout
+WATCH_LIVELINESS = """
+import sys, time, zenoh
+conf, key, want, timeout = sys.argv[1], sys.argv[2], sys.argv[3] == "alive", float(sys.argv[4])
+with zenoh.open(zenoh.Config.from_file(conf)) as s:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        alive = any(r.ok is not None for r in s.liveliness().get(key, timeout=1.0))
+        if alive == want:
+            sys.exit(0)
+        time.sleep(0.2)
+sys.exit(1)
+"""
+
+
+def _liveliness(hosts: Hosts, host: str, conf: str, key: str, state: str, timeout: float = 60) -> bool:
+    """``key``'s liveliness token reaches ``state`` ("alive" / "gone") as seen from ``host``."""
+    proc = subprocess.run(["ip", "netns", "exec", hosts.ns[host], sys.executable, "-c", WATCH_LIVELINESS, conf, key,
+                           state, str(timeout)], capture_output=True, text=True, timeout=timeout + 60)
+    return proc.returncode == 0
+
+
+@pytest.mark.slow
+def test_a_cut_between_two_routers_mid_mission_loses_nothing_and_the_mission_completes(tmp_path):
+    """Two routers, one per host: the vehicle host's (the SITL its client) and the service
+    host's (the service and the operator its clients), linked only over the vehicle host's
+    veth. Mid-mission the link is cut until the service has lost the vehicle's heartbeat and
+    the operator no longer sees the vehicle's liveliness token (the routers' session is
+    gone, not just stalled); once it is back the routers relink, the mission completes, and
+    every bearing the rover took is journaled: one per step and the first look, with no gap
+    in the sensor's sequence numbers."""
+    why = _netns_available()
+    if why:
+        pytest.skip(why)
+    steps = 40
+    hosts = Hosts()
+    procs: list[Output] = []
+    journal = tmp_path / "journal.db"
+    try:
+        r1_conf = example("zenoh-router.json5", tmp_path)   # the vehicle host's: every interface, 7447
+        r2_conf = example("zenoh-router.json5", tmp_path, listen="tcp/0.0.0.0:7448", connect="tcp/10.77.1.1:7447")
+        veh_conf = example("zenoh-client.json5", tmp_path, connect="tcp/127.0.0.1:7447")
+        svc_conf = example("zenoh-client.json5", tmp_path, connect="tcp/127.0.0.1:7448")
+        op_conf = example("zenoh-client.json5", tmp_path, connect="tcp/10.77.2.1:7448")
+        vehicle_token = keys.liveliness_vehicle(FLEET, 1)
+        procs.append(hosts.run("vehicle", "router", "--config", r1_conf))
+        procs[-1].wait_for("robustloc router: zenoh")
+        procs.append(hosts.run("service", "router", "--config", r2_conf))
+        procs[-1].wait_for("robustloc router: zenoh")
+        procs.append(hosts.run("service", "serve", "--journal", str(journal), "--max-steps", str(steps),
+                               "--prefix", FLEET, "--zenoh-config", svc_conf))
+        procs[-1].wait_for("robustloc serve: prefix")
+        procs.append(hosts.run("vehicle", "sim", "--zenoh-config", veh_conf, "--prefix", FLEET, "--seed", "5"))
+        assert _liveliness(hosts, "operator", op_conf, vehicle_token, "alive"), "the vehicle never reached the operator"
+        assert wait_until(lambda: _journaled_bearings(journal) >= 3, 60, 0.1), "the mission did not start"
+        hosts.link("vehicle", up=False)   # the routers' only link
+        cut_at = _journaled_bearings(journal)
+        status = {}
+
+        def vehicle_lost() -> bool:
+            status.update(_client(hosts, op_conf, "status"))
+            return 1 in status["health"]["vehicles_lost"]
+        assert wait_until(vehicle_lost, 60, 0.5), status.get("health")
+        assert _liveliness(hosts, "operator", op_conf, vehicle_token, "gone"), "the routers' session outlived the cut"
+        assert journal_mission_state(journal) == "running" and _journaled_bearings(journal) < steps + 1
+        hosts.link("vehicle", up=True)
+        assert _liveliness(hosts, "operator", op_conf, vehicle_token, "alive"), "the routers did not relink"
+        assert wait_until(lambda: journal_mission_state(journal) == "completed", 120, 0.2), \
+            "the mission did not complete once the link was back"
+        final = _client(hosts, op_conf, "status")
+    finally:
+        outputs = [p.stop() for p in reversed(procs)]   # the vehicle, the service, then the routers
+        hosts.close()
+    assert final["mission"]["state"] == "completed" and sum(final["mission"]["steps"].values()) == steps
+    assert final["health"]["vehicles_lost"] == []   # back
+    with Journal(journal) as j:
+        bearings = [e.payload for e in j.events(("bearing",))]
+        updates = [e.payload for e in j.events(("update",))]
+    assert cut_at < len(bearings)   # the mission went on after the cut
+    # nothing lost: one bearing per step and the first look, all journaled, none missing in the sequence
+    assert len(bearings) == steps + 1, (len(bearings), outputs)
+    assert sum(u["bearings"] for u in updates) == steps + 1
+    seqs = sorted(b["seq"] for b in bearings)
+    assert seqs == list(range(seqs[0], seqs[0] + steps + 1)), seqs

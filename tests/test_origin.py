@@ -1,0 +1,145 @@
+"""The map's origin from MAVLink GPS_GLOBAL_ORIGIN, over real sockets.
+
+- The SITL announces its EKF origin (SIM_OPOS_LAT/LNG/ALT, ArduPilot SITL's start location)
+  as ArduPilot does once the origin is set: HOME_POSITION and GPS_GLOBAL_ORIGIN at boot,
+  and GPS_GLOBAL_ORIGIN again on MAV_CMD_REQUEST_MESSAGE 49 (a pymavlink client on UDP).
+- The service, started after that announcement went by, asks for it (the SITL on UDP, the
+  UDP bridge into Zenoh), and reports it per vehicle in ``service/state``.
+- Over a mission the estimate carries the origin, and the Foxglove view's LocationFix goes
+  through it; ``--foxglove-home`` overrides it."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from conftest import free_port, open_zenoh_pair, query_json, wait_until
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
+from test_service import PAPER, Mission
+
+from robustloc.bridges import keys
+from robustloc.bridges.geodesy import local_to_geodetic
+from robustloc.bridges.router import UdpRouter
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+#: somewhere that is not the SITL's default (CMAC): the origin can only come from the vehicle
+ORIGIN = (48.8583701, 2.2944813, 35.0)
+OPOS = (("SIM_OPOS_LAT", ORIGIN[0]), ("SIM_OPOS_LNG", ORIGIN[1]), ("SIM_OPOS_ALT", ORIGIN[2]))
+
+
+def _wire_origin(origin) -> tuple[float, float, float]:
+    """The origin as GPS_GLOBAL_ORIGIN carries it (degE7, mm), read back."""
+    return round(origin[0] * 1e7) * 1e-7, round(origin[1] * 1e7) * 1e-7, round(origin[2] * 1000) / 1000
+
+
+def _recv(conn, kind: str, timeout: float = 20.0):
+    return conn.recv_match(type=kind, blocking=True, timeout=timeout)
+
+
+def test_sitl_announces_its_ekf_origin_at_boot_and_on_request_over_udp():
+    port = free_port("udp")
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190,
+                                     dialect="ardupilotmega")
+    sim = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=1, udp=(f"udpout:127.0.0.1:{port}",), params=OPOS))
+    try:
+        sim.start()
+        announced = {}
+        while len(announced) < 2:   # HOME_POSITION and GPS_GLOBAL_ORIGIN, once each, unrequested
+            msg = gcs.recv_match(type=["HOME_POSITION", "GPS_GLOBAL_ORIGIN"], blocking=True, timeout=20)
+            assert msg is not None, f"only {sorted(announced)} at boot"
+            announced[msg.get_type()] = msg
+        boot, home = announced["GPS_GLOBAL_ORIGIN"], announced["HOME_POSITION"]
+        assert (boot.latitude, boot.longitude, boot.altitude) == (
+            round(ORIGIN[0] * 1e7), round(ORIGIN[1] * 1e7), round(ORIGIN[2] * 1000))
+        assert (home.latitude, home.longitude) == (boot.latitude, boot.longitude)
+        # the rover starts at LOCAL_NED (0, 0): its GLOBAL_POSITION_INT is the origin
+        pos = _recv(gcs, "GLOBAL_POSITION_INT")
+        assert pos is not None and (pos.lat, pos.lon) == (boot.latitude, boot.longitude)
+        # MAV_CMD_REQUEST_MESSAGE 49: acked, then the message once more
+        gcs.mav.command_long_send(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+                                  0, 0, 0, 0, 0, 0)
+        ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=20,
+                             condition=f"COMMAND_ACK.command=={M.MAV_CMD_REQUEST_MESSAGE}")
+        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+        again = _recv(gcs, "GPS_GLOBAL_ORIGIN")
+        assert again is not None and (again.latitude, again.longitude, again.altitude) == \
+            (boot.latitude, boot.longitude, boot.altitude)
+    finally:
+        sim.stop()
+        gcs.close()
+
+
+def test_service_started_after_the_announcement_requests_the_origin_through_the_udp_bridge(tmp_path):
+    port = free_port("udp")
+    pair = open_zenoh_pair()
+    sim = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=2, udp=(f"udpout:127.0.0.1:{port}",), params=OPOS))
+    bridge = UdpRouter(pair.b, 1, f"udpin:127.0.0.1:{port}", endpoint_role="vehicle")
+    heartbeats = []
+    sub = pair.a.declare_subscriber(keys.mavlink_out("robustloc", 1), lambda s: heartbeats.append(1))
+    try:
+        with bridge:
+            sim.start()
+            # the vehicle is up and its boot announcement has gone by before the service listens
+            assert wait_until(lambda: len(heartbeats) > 10, 20), "no MAVLink through the bridge"
+            config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+            with Service(config, session=pair.a) as svc:
+                state_key = keys.service_queryable("robustloc", "state")
+
+                def origin():
+                    return query_json(pair.b, state_key)["vehicles"]["1"]["origin"]
+                assert wait_until(origin, 30, 0.2), query_json(pair.b, state_key)["vehicles"]["1"]
+                state = query_json(pair.b, state_key)
+            sim.stop()
+    finally:
+        sub.undeclare()
+        sim.stop()
+        pair.b.close()
+        pair.a.close()
+    assert state["counters"]["command.request_origin"] >= 1
+    assert state["counters"]["vehicle.request_message_accepted"] >= 1
+    assert state["vehicles"]["1"]["origin"] == pytest.approx(_wire_origin(ORIGIN), abs=1e-9)
+
+
+def test_estimates_carry_the_origin_and_the_view_maps_through_it_unless_overridden(tmp_path):
+    pytest.importorskip("foxglove")
+    from test_foxglove import WsClient
+
+    from robustloc.service import foxglove as fx
+
+    m = Mission(tmp_path, steps=3)
+    m.sims = [SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=3, lockstep=True, params=OPOS), session=m.pair.b)]
+    override = (-12.5, 130.8, 10.0)
+    views = [fx.FoxgloveView(0), fx.FoxgloveView(0, home=override)]
+    clients = []
+    try:
+        with views[0], views[1], Service(m.config, session=m.pair.a) as svc:
+            for view in views:
+                svc.add_listener(view.publish)
+                clients.append(WsClient(view.port))
+            m.start_sims()
+            assert svc.wait(timeout=60), "mission did not complete"
+            assert wait_until(lambda: len(m.estimates) >= 3, 10)
+            last = m.estimates[-1]
+            fix = fx.vehicle_topic(1, "fix")
+
+            def fixed(client, home):   # the latest fix is the last pose through ``home``
+                got = client.latest(fix)
+                want = local_to_geodetic(last.poses[1][0], last.poses[1][1], home[0], home[1])
+                return got is not None and math.isclose(got["latitude"], want[0], abs_tol=1e-12) and \
+                    math.isclose(got["longitude"], want[1], abs_tol=1e-12)
+            assert wait_until(lambda: fixed(clients[0], last.origin), 15), clients[0].latest(fix)
+            assert wait_until(lambda: fixed(clients[1], override), 15), clients[1].latest(fix)
+        m.stop_sims()
+    finally:
+        for c in clients:
+            c.close()
+        m.close()
+    assert last.origin == pytest.approx(_wire_origin(ORIGIN), abs=1e-9)
+    assert all(e.origin == last.origin for e in m.estimates)   # known before the first estimate
+    assert clients[0].latest(fix)["altitude"] == pytest.approx(ORIGIN[2])
+    logs = [msg["message"] for _t, msg in clients[0].messages[fx.LOG]]
+    assert any(line.startswith("map origin: the vehicles' EKF origin 48.8583701") for line in logs), logs
+    assert views[0].home == last.origin and views[1].home == override
