@@ -6,7 +6,8 @@ One translator, :class:`FoxgloveView`, fed with the payloads the service publish
 simulator publishes them, the truth records and camera frames. Three ways to feed it:
 
 - ``robustloc serve --foxglove PORT``: a listener of the service's outputs
-  (:meth:`robustloc.service.daemon.Service.add_listener`), no truth, no camera;
+  (:meth:`robustloc.service.daemon.Service.add_listener`) and of the vehicles' camera
+  frames (:func:`subscribe` with ``service`` and ``truth`` off), never the truth;
 - ``robustloc view --foxglove PORT``: a separate process subscribing over Zenoh to a
   running service (:func:`run_view`), with the truth and camera frames when published;
 - ``robustloc demo --foxglove PORT``: as ``view``, in the demo's process.
@@ -26,7 +27,7 @@ topic                                     schema                  what
 ``/robustloc/vehicle/<id>/fix``           foxglove.LocationFix    estimated position, through the
                                                                   home origin (a Map panel)
 ``/robustloc/vehicle/<id>/fix_true``      foxglove.LocationFix    true position (where known)
-``/robustloc/vehicle/<id>/camera``        foxglove.CompressedImage  camera frames (view, demo)
+``/robustloc/vehicle/<id>/camera``        foxglove.CompressedImage  camera frames
 ``/robustloc/log``                        foxglove.Log            rejections, health changes,
                                                                   the serve loop's waiting lines
 ``/robustloc/metrics``                    JSON (schema below)     sigma_max, sigma_min, error per

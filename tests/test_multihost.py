@@ -9,7 +9,10 @@
 - In three Linux network namespaces (root; skipped with the reason elsewhere) joined
   only by two veth links to the service host's router: the operator reads the service,
   its link is cut, the mission completes with every bearing journaled, and once the
-  link is back the operator reads the service's last estimate."""
+  link is back the operator reads the service's last estimate.
+- In those namespaces with a router on each of the vehicle and service hosts: the link
+  between the two routers is cut mid-mission until the routers' session is gone, and
+  once it is back the mission completes with no bearing lost."""
 
 from __future__ import annotations
 
