@@ -22,7 +22,7 @@ import cv2
 import jsonschema
 import numpy as np
 import pytest
-from conftest import free_port, wait_until
+from conftest import free_port, query_json, wait_until
 from mcap.reader import make_reader
 from test_service import PAPER, Mission
 
@@ -406,6 +406,9 @@ def test_serve_with_foxglove_flag_logs_its_waiting_lines_and_forwards_camera_fra
             assert wait_until(received, 30, 0.05), (client.topics(), client.errors)
             assert camera.matching_status.matching
             camera.undeclare()
+            # the view asked for the scored candidates on every plan
+            config = query_json(vehicle, keys.service_queryable("robustloc", "config"))
+            assert config["plan_candidates"] == fx.FAN_CANDIDATES
     finally:
         if client is not None:
             client.close()
@@ -426,6 +429,7 @@ def test_serve_with_foxglove_flag_logs_its_waiting_lines_and_forwards_camera_fra
             camera = vehicle.declare_publisher(keys.camera("robustloc", 2))
             assert wait_until(lambda: bearing.matching_status.matching, 20)
             assert not camera.matching_status.matching
+            assert query_json(vehicle, keys.service_queryable("robustloc", "config"))["plan_candidates"] == 0
             bearing.undeclare()
             camera.undeclare()
     finally:
