@@ -228,7 +228,9 @@ class Estimate(_Message):
     poses: {vehicle: (x m, y m, theta rad)} world frame. criterion / criterion_value: name
     and value of the design criterion at this step (value None if not computed).
     observable: source constrained by the measurements; reason: why not (or "").
-    timings: {stage: milliseconds} (``update_ms``, ``plan_ms``, ...).
+    timings: {stage: milliseconds} (``update_ms``, ``plan_ms``, ...). origin: (lat deg, lon
+    deg, alt m AMSL) of the world frame's (0, 0), the vehicles' EKF origin (GPS_GLOBAL_ORIGIN),
+    or None while none is known.
     """
 
     TYPE: ClassVar[str] = "estimate"
@@ -243,10 +245,15 @@ class Estimate(_Message):
     observable: bool = True
     reason: str = ""
     timings: Mapping[str, float] = field(default_factory=dict)
+    origin: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         k = self.TYPE
         object.__setattr__(self, "step", _int(self.step, k, "step"))
+        if self.origin is not None:
+            object.__setattr__(self, "origin", _vector(self.origin, 3, k, "origin"))
+            if not (-90.0 <= self.origin[0] <= 90.0 and -180.0 <= self.origin[1] <= 180.0):
+                raise _fail(k, "origin", f"must be (lat, lon, alt) in degrees and m, got {self.origin}")
         object.__setattr__(self, "time", _float(self.time, k, "time"))
         object.__setattr__(self, "observable", _bool(self.observable, k, "observable"))
         if self.source is not None:
@@ -286,6 +293,7 @@ class Estimate(_Message):
             "poses": {str(v): list(p) for v, p in self.poses.items()},
             "criterion": self.criterion, "criterion_value": self.criterion_value,
             "observable": self.observable, "reason": self.reason, "timings": dict(self.timings),
+            "origin": None if self.origin is None else list(self.origin),
         }
 
     @classmethod
@@ -296,7 +304,7 @@ class Estimate(_Message):
             source=obj.get("source"), source_cov=obj.get("source_cov"),
             poses=obj.get("poses") or {}, criterion=obj.get("criterion", ""),
             criterion_value=obj.get("criterion_value"), observable=_require(obj, k, "observable"),
-            reason=obj.get("reason", ""), timings=obj.get("timings") or {},
+            reason=obj.get("reason", ""), timings=obj.get("timings") or {}, origin=obj.get("origin"),
         )
 
 
@@ -309,7 +317,10 @@ class Plan(_Message):
 
     heading: rad, world frame, wrapped. target: (north, east, down) m in MAV_FRAME_LOCAL_NED,
     the position sent as SET_POSITION_TARGET_LOCAL_NED. criterion: name; score: its value
-    for the chosen heading. time: s.
+    for the chosen heading. time: s. candidates / candidate_scores (optional, only when the
+    service is configured to carry them: ``plan_candidates``): headings of the planner's
+    grid, rad, world frame, and the criterion's value at each before the guard (null where
+    undefined); the chosen heading may lie between them (the planner refines).
     """
 
     TYPE: ClassVar[str] = "plan"
@@ -321,21 +332,42 @@ class Plan(_Message):
     criterion: str
     score: float
     time: float = 0.0
+    candidates: tuple[float, ...] = ()
+    candidate_scores: tuple[float | None, ...] = ()
 
     def __post_init__(self) -> None:
         k = self.TYPE
         object.__setattr__(self, "vehicle", _int(self.vehicle, k, "vehicle"))
         object.__setattr__(self, "step", _int(self.step, k, "step"))
+        c, cs = self.candidates, self.candidate_scores
+        if type(c) is not tuple or type(cs) is not tuple or c or cs:   # (the default: nothing to check)
+            self._check_candidates()
         object.__setattr__(self, "heading", wrap_angle(_float(self.heading, k, "heading")))
         object.__setattr__(self, "target", _vector(self.target, 3, k, "target"))
         object.__setattr__(self, "criterion", _str(self.criterion, k, "criterion"))
         object.__setattr__(self, "score", _float(self.score, k, "score"))
         object.__setattr__(self, "time", _float(self.time, k, "time"))
 
+    def _check_candidates(self) -> None:
+        k = self.TYPE
+        for name in ("candidates", "candidate_scores"):
+            v = getattr(self, name)
+            if isinstance(v, (str, bytes, Mapping)) or not hasattr(v, "__len__"):
+                raise _fail(k, name, f"must be a list of numbers, got {v!r}")
+        if len(self.candidates) != len(self.candidate_scores):
+            raise _fail(k, "candidate_scores", f"has {len(self.candidate_scores)} values for "
+                                               f"{len(self.candidates)} candidates")
+        object.__setattr__(self, "candidates", tuple(wrap_angle(_float(h, k, f"candidates[{i}]"))
+                                                     for i, h in enumerate(self.candidates)))
+        object.__setattr__(self, "candidate_scores", tuple(
+            None if c is None else _float(c, k, f"candidate_scores[{i}]") for i, c in enumerate(self.candidate_scores)))
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "vehicle": self.vehicle, "step": self.step, "heading": self.heading, "target": list(self.target),
             "criterion": self.criterion, "score": self.score, "time": self.time,
+            **({"candidates": list(self.candidates), "candidate_scores": list(self.candidate_scores)}
+               if self.candidates else {}),
         }
 
     @classmethod
@@ -345,7 +377,8 @@ class Plan(_Message):
             vehicle=_require(obj, k, "vehicle"), step=_require(obj, k, "step"),
             heading=_require(obj, k, "heading"), target=_require(obj, k, "target"),
             criterion=_require(obj, k, "criterion"), score=_require(obj, k, "score"),
-            time=obj.get("time", 0.0),
+            time=obj.get("time", 0.0), candidates=obj.get("candidates") or (),
+            candidate_scores=obj.get("candidate_scores") or (),
         )
 
 

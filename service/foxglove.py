@@ -6,7 +6,8 @@ One translator, :class:`FoxgloveView`, fed with the payloads the service publish
 simulator publishes them, the truth records and camera frames. Three ways to feed it:
 
 - ``robustloc serve --foxglove PORT``: a listener of the service's outputs
-  (:meth:`robustloc.service.daemon.Service.add_listener`), no truth, no camera;
+  (:meth:`robustloc.service.daemon.Service.add_listener`) and of the vehicles' camera
+  frames (:func:`subscribe` with ``service`` and ``truth`` off), never the truth;
 - ``robustloc view --foxglove PORT``: a separate process subscribing over Zenoh to a
   running service (:func:`run_view`), with the truth and camera frames when published;
 - ``robustloc demo --foxglove PORT``: as ``view``, in the demo's process.
@@ -21,11 +22,12 @@ topic                                     schema                  what
                                                                   source estimate and its 3-sigma
                                                                   ellipse, the true source, each
                                                                   vehicle's chosen heading/target
+                                                                  and its scored candidates
 ``/tf``                                   foxglove.FrameTransforms  ``map`` -> ``local_ned``
 ``/robustloc/vehicle/<id>/fix``           foxglove.LocationFix    estimated position, through the
                                                                   home origin (a Map panel)
 ``/robustloc/vehicle/<id>/fix_true``      foxglove.LocationFix    true position (where known)
-``/robustloc/vehicle/<id>/camera``        foxglove.CompressedImage  camera frames (view, demo)
+``/robustloc/vehicle/<id>/camera``        foxglove.CompressedImage  camera frames
 ``/robustloc/log``                        foxglove.Log            rejections, health changes,
                                                                   the serve loop's waiting lines
 ``/robustloc/metrics``                    JSON (schema below)     sigma_max, sigma_min, error per
@@ -33,8 +35,10 @@ topic                                     schema                  what
 ``/robustloc/estimate|plan|diagnostics``  JSON                    the payloads as published
 ========================================  ======================  ==============================
 
-The Plan message carries the chosen heading and its score only, not every candidate's:
-the scene shows the chosen heading, not a fan of scored candidates.
+When the service carries the planner's scored grid on its plans (``plan_candidates``;
+``serve --foxglove`` and ``demo --foxglove`` ask for FAN_CANDIDATES of them), the scene
+draws them as a fan of segments from the vehicle, coloured by score (:func:`candidate_colors`),
+under the chosen heading's arrow.
 
 Callbacks only enqueue; one thread of the view builds and logs the messages (the scene
 at most every SCENE_PERIOD s, and again every REFRESH_PERIOD s with the latest fixes
@@ -62,8 +66,8 @@ import numpy as np
 from robustloc.bridges import keys
 from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME, local_to_geodetic
 from robustloc.bridges.messages import Diagnostics, Estimate, Plan
-from robustloc.errors import ConfigError, RobustlocError
-from robustloc.graphs.criteria import covariance_criteria
+from robustloc.errors import ConfigError, InputError, RobustlocError
+from robustloc.graphs.criteria import covariance_criteria, parse_criterion
 from robustloc.service.export import yaw_quaternion
 
 log = logging.getLogger(__name__)
@@ -82,6 +86,11 @@ MAX_PATH = 5000         # points kept per path (oldest dropped)
 MAX_QUEUE = 1024        # inputs waiting for the view's thread; beyond it an input is dropped and counted
 ELLIPSE_SIGMA = 3.0     # the covariance ellipse drawn: this many standard deviations
 HEALTH_PERIOD = 2.0     # s between health polls of ``robustloc view``
+#: plan_candidates a view asks the service for when the config leaves it 0 (every 5 deg of the grid)
+FAN_CANDIDATES = 72
+#: the candidates' colour scale, worst to best (viridis' ends and middle), linear between stops
+FAN_COLORS = ((0.267, 0.005, 0.329), (0.128, 0.567, 0.551), (0.993, 0.906, 0.144))
+FAN_UNDEFINED = (0.5, 0.5, 0.5)   # a candidate whose score is undefined (null)
 
 #: JSON Schema of ``/robustloc/metrics`` (one message per estimate)
 METRICS_SCHEMA = {
@@ -110,6 +119,34 @@ def covariance_ellipse(center: Any, cov: Any, n_sigma: float = ELLIPSE_SIGMA, n:
     return np.asarray(center, dtype=float)[None, :] + pts.T
 
 
+def candidate_colors(scores: Any, criterion: str, chosen: float) -> list[tuple[float, float, float]]:
+    """(r, g, b) per candidate score (None: undefined, grey): linear in the score from
+    the worst (FAN_COLORS[0]) to the best (FAN_COLORS[-1]) of the grid. Which end is best:
+    the ``criterion``'s (graphs.criteria: maximised or minimised), or, for a label that
+    names none, the end nearer ``chosen``, the chosen heading's score."""
+    vals = [v for v in scores if v is not None]
+    if not vals:
+        return [FAN_UNDEFINED] * len(scores)
+    lo, hi = min(vals), max(vals)
+    try:
+        best_high = parse_criterion(criterion).maximise
+    except InputError:
+        best_high = abs(chosen - hi) <= abs(chosen - lo)
+    span = hi - lo
+    out = []
+    for v in scores:
+        if v is None:
+            out.append(FAN_UNDEFINED)
+            continue
+        t = 1.0 if span == 0 else (v - lo) / span
+        t = t if best_high else 1.0 - t
+        x = t * (len(FAN_COLORS) - 1)
+        i = min(int(x), len(FAN_COLORS) - 2)
+        f = x - i
+        out.append(tuple(a + f * (b - a) for a, b in zip(FAN_COLORS[i], FAN_COLORS[i + 1])))
+    return out
+
+
 def parse_home(text: str) -> tuple[float, float, float]:
     """``"LAT,LON[,ALT]"`` (degrees, degrees, m) -> a home origin; ConfigError if not."""
     try:
@@ -132,8 +169,9 @@ def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--foxglove-record", metavar="FILE.mcap",
                    help="also record the view's channels to this MCAP file (must not exist), to play back in Foxglove")
     g.add_argument("--foxglove-home", metavar="LAT,LON[,ALT]",
-                   help="geodetic origin of the local frame, for the map's LocationFix "
-                        "(default ArduPilot SITL's home, %s)" % ",".join(map(str, ARDUPILOT_SITL_HOME)))
+                   help="geodetic origin of the local frame, for the map's LocationFix (default: the vehicles' "
+                        "EKF origin, GPS_GLOBAL_ORIGIN, as the estimate carries it; before one is known "
+                        "ArduPilot SITL's home, %s)" % ",".join(map(str, ARDUPILOT_SITL_HOME)))
 
 
 def view_from_args(args: argparse.Namespace, name: str = "robustloc") -> FoxgloveView | None:
@@ -141,7 +179,7 @@ def view_from_args(args: argparse.Namespace, name: str = "robustloc") -> Foxglov
     --foxglove or --foxglove-record."""
     if getattr(args, "foxglove", None) is None and getattr(args, "foxglove_record", None) is None:
         return None
-    home = ARDUPILOT_SITL_HOME if args.foxglove_home is None else parse_home(args.foxglove_home)
+    home = None if args.foxglove_home is None else parse_home(args.foxglove_home)
     return FoxgloveView(args.foxglove, args.foxglove_host, home, name=name, record=args.foxglove_record)
 
 
@@ -153,10 +191,11 @@ class FoxgloveView:
     """The Foxglove WebSocket server and its channels (see the module docstring).
     ``port`` 0 takes any free port (:attr:`port` says which), None: no server.
     ``record``: also write every channel to this MCAP file (it must not exist), which
-    Foxglove plays back with the same layout. A context manager."""
+    Foxglove plays back with the same layout. ``home``: the map's origin (lat deg, lon deg,
+    alt m), None: the estimates' (:attr:`home`). A context manager."""
 
     def __init__(self, port: int | None, host: str = "127.0.0.1",
-                 home: tuple[float, float, float] = ARDUPILOT_SITL_HOME, name: str = "robustloc",
+                 home: tuple[float, float, float] | None = None, name: str = "robustloc",
                  record: str | Path | None = None) -> None:
         if port is not None and (isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535):
             raise ConfigError(f"--foxglove must be a TCP port 0..65535, got {port!r}")
@@ -166,7 +205,8 @@ class FoxgloveView:
         if self.record is not None and (self.record.exists() or not self.record.parent.is_dir()):
             why = "exists" if self.record.exists() else "is in a folder that does not exist"
             raise ConfigError(f"--foxglove-record {self.record} {why}")
-        self.host, self.requested_port, self.home, self.name = host, port, tuple(home), name
+        self.host, self.requested_port, self.name = host, port, name
+        self.home_override = None if home is None else tuple(home)
         self._mcap = None
         self._lock = threading.Lock()
         self._subscribed: dict[str, int] = {}   # topic -> WebSocket clients subscribed
@@ -244,6 +284,16 @@ class FoxgloveView:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    @property
+    def home(self) -> tuple[float, float, float]:
+        """The geodetic origin (lat deg, lon deg, alt m) the fixes go through: ``home`` as
+        given (--foxglove-home), else the latest estimate's origin (the vehicles' EKF
+        origin, GPS_GLOBAL_ORIGIN), else ArduPilot SITL's home."""
+        if self.home_override is not None:
+            return self.home_override
+        est = self._estimate
+        return est.origin if est is not None and est.origin is not None else ARDUPILOT_SITL_HOME
 
     def has_subscriber(self, topic: str) -> bool:
         """A WebSocket client subscribes to ``topic`` (the server has taken the subscription)."""
@@ -359,16 +409,19 @@ class FoxgloveView:
     def _fix(self, vehicle: int, what: str, north: float, east: float, wall: float) -> None:
         m = self._fx.messages
         self._last_fix[(vehicle, what)] = (north, east)
-        lat, lon = local_to_geodetic(north, east, self.home[0], self.home[1])
+        home = self.home
+        lat, lon = local_to_geodetic(north, east, home[0], home[1])
         self._channel(vehicle_topic(vehicle, what), "fix").log(
             m.LocationFix(timestamp=m.Timestamp.from_epoch_secs(wall), frame_id=f"vehicle-{vehicle}",
-                          latitude=lat, longitude=lon, altitude=self.home[2]), log_time=_ns(wall))
+                          latitude=lat, longitude=lon, altitude=home[2]), log_time=_ns(wall))
 
     def _on_estimate(self, est: Estimate, wall: float) -> None:
         old = self._estimate
         if old is not None and old.observable != est.observable:
             self._log("info" if est.observable else "warning",
                       "source observable" if est.observable else f"source not observable: {est.reason}", wall)
+        if est.origin is not None and (old is None or old.origin != est.origin) and self.home_override is None:
+            self._log("info", "map origin: the vehicles' EKF origin %.7f, %.7f, %.1f m" % est.origin, wall)
         self._estimate = est
         for v, pose in est.poses.items():
             path = self._believed.setdefault(v, deque(maxlen=MAX_PATH))
@@ -482,6 +535,16 @@ class FoxgloveView:
                                                         head_diameter=0.5 * s, color=color(1.0, 0.6, 0.1))],
                                spheres=[sphere(tx, ty, color(1.0, 0.6, 0.1), 0.5)],
                                texts=[text(tx, ty, f"{plan.criterion} {plan.score:.3g}", color(1.0, 0.6, 0.1))]))
+            if plan.candidates:   # the scored grid: a segment per heading, coloured by its score
+                pts, cols = [], []
+                for h, c in zip(plan.candidates, candidate_colors(plan.candidate_scores, plan.criterion, plan.score)):
+                    pts += [m.Point3(x=float(x), y=float(y), z=0.0),
+                            m.Point3(x=float(x + 0.8 * length * math.cos(h)), y=float(y + 0.8 * length * math.sin(h)),
+                                     z=0.0)]
+                    cols += [color(*c), color(*c)]
+                ents.append(entity(f"vehicle-{v}/candidates", lines=[m.LinePrimitive(
+                    type=m.LinePrimitiveLineType.LineList, pose=pose(0, 0), thickness=2.0, scale_invariant=True,
+                    points=pts, colors=cols)]))
         est = self._estimate
         if est is not None and est.source is not None:
             prims: dict[str, list] = {"spheres": [sphere(*est.source, color(0.1, 0.85, 0.3))],
@@ -521,15 +584,18 @@ class _Subscriptions:
             self.view._subscribed[channel.topic] = max(self.view._subscribed.get(channel.topic, 0) - 1, 0)
 
 
-def subscribe(view: FoxgloveView, session: Any, prefix: str, service: bool = True) -> list[Any]:
-    """Feed ``view`` from Zenoh: the truth records and camera frames of ``prefix`` and, with
-    ``service``, the service's estimate, plan and diagnostics (AdvancedSubscribers: the
-    latest of each at once from the service's cache). The handles, to undeclare."""
+def subscribe(view: FoxgloveView, session: Any, prefix: str, service: bool = True, truth: bool = True) -> list[Any]:
+    """Feed ``view`` from Zenoh: the camera frames of every vehicle of ``prefix``
+    (``<prefix>/*/camera``, what the SITL's camera and the vision bridge's source publish),
+    with ``truth`` the truth records and, with ``service``, the service's estimate, plan and
+    diagnostics (AdvancedSubscribers: the latest of each at once from the service's cache).
+    The handles, to undeclare."""
     import zenoh.ext
 
-    subs = [session.declare_subscriber(keys.sim_truth(prefix), lambda s: view.truth(s.payload.to_bytes())),
-            session.declare_subscriber(f"{keys.check_prefix(prefix)}/*/camera",
+    subs = [session.declare_subscriber(f"{keys.check_prefix(prefix)}/*/camera",
                                        lambda s: view.camera(s.payload.to_bytes()))]
+    if truth:
+        subs.append(session.declare_subscriber(keys.sim_truth(prefix), lambda s: view.truth(s.payload.to_bytes())))
     if service:
         for topic in RAW:
             key = {"estimate": keys.estimate, "plan": keys.plan, "diagnostics": keys.diagnostics}[topic](prefix)

@@ -22,7 +22,7 @@ import cv2
 import jsonschema
 import numpy as np
 import pytest
-from conftest import free_port, wait_until
+from conftest import free_port, query_json, wait_until
 from mcap.reader import make_reader
 from test_service import PAPER, Mission
 
@@ -34,10 +34,12 @@ from robustloc.bridges import keys
 from robustloc.bridges.camera import Equirectangular360
 from robustloc.bridges.frames import FrameMeta, encode_frame
 from robustloc.bridges.geodesy import ARDUPILOT_SITL_HOME, local_to_geodetic
-from robustloc.bridges.messages import Estimate
+from robustloc.bridges.messages import Estimate, Plan
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.demo import DemoOptions, run_demo_mission
 from robustloc.errors import ConfigError
+from robustloc.graphs.criteria import parse_criterion
+from robustloc.graphs.planner import candidate_headings
 from robustloc.service import foxglove as fx
 from robustloc.service.daemon import Service
 from robustloc.sim.render import render_frame
@@ -153,7 +155,7 @@ def _validate(obj: dict, name: str) -> None:
 
 
 def test_serve_hook_streams_every_channel_with_payloads_that_decode(tmp_path):
-    m = Mission(tmp_path, steps=8)
+    m = Mission(tmp_path, steps=8, plan_candidates=fx.FAN_CANDIDATES)   # as serve --foxglove sets it
     view = fx.FoxgloveView(0, record=tmp_path / "live.mcap")
     client = None
     try:
@@ -232,6 +234,23 @@ def test_serve_hook_streams_every_channel_with_payloads_that_decode(tmp_path):
     believed = ents["vehicle-1/believed"]["lines"][0]["points"]
     assert (believed[-1].get("x", 0.0), believed[-1].get("y", 0.0)) == pytest.approx(last.poses[1][:2], abs=1e-12)
     assert len(ents["vehicle-1/true"]["lines"][0]["points"]) > 5
+    # the candidates of the last plan: every 5th heading of the 360-grid, a segment each from the
+    # vehicle, the best-scored (by the criterion used) in the scale's best colour, the worst in its worst
+    plan = m.plans[-1]
+    assert Plan.from_dict(client.latest(fx.RAW["plan"])) == plan
+    assert np.array_equal(plan.candidates, candidate_headings(360)[::5]) and len(plan.candidate_scores) == 72
+    sign = -1.0 if parse_criterion(plan.criterion).maximise else 1.0   # sign * score: the lower the better
+    scores = sign * np.array([np.nan if v is None else v for v in plan.candidate_scores])
+    assert np.isfinite(scores).sum() > 36
+    fan = ents["vehicle-1/candidates"]["lines"][0]
+    pts = np.array([[p.get("x", 0.0), p.get("y", 0.0)] for p in fan["points"]])
+    assert pts.shape == (144, 2) and fan.get("type") == "LINE_LIST"
+    assert pts[0::2] == pytest.approx(np.tile(last.poses[1][:2], (72, 1)), abs=1e-12)
+    ray = pts[1::2] - pts[0::2]
+    assert np.arctan2(ray[:, 1], ray[:, 0]) == pytest.approx(np.array(plan.candidates), abs=1e-9)
+    cols = np.array([[c.get("r", 0.0), c.get("g", 0.0), c.get("b", 0.0)] for c in fan["colors"][0::2]])
+    assert cols[np.nanargmin(scores)] == pytest.approx(fx.FAN_COLORS[-1], abs=1e-6)
+    assert cols[np.nanargmax(scores)] == pytest.approx(fx.FAN_COLORS[0], abs=1e-6)
     tf = client.latest(fx.TF)["transforms"][0]
     assert (tf["parent_frame_id"], tf["child_frame_id"]) == (fx.DISPLAY_FRAME, fx.WORLD_FRAME)
 
@@ -341,17 +360,33 @@ def test_shipped_layout_is_current_and_names_the_views_topics():
         assert field in fx.METRICS_SCHEMA["properties"] and f"{fx.METRICS}.{field}" in text
 
 
-def test_serve_with_foxglove_flag_logs_its_waiting_lines_to_the_view(tmp_path):
+def _serve(tmp_path, endpoint: str, *flags: str) -> tuple[subprocess.Popen, str]:
+    """``robustloc serve`` listening on ``endpoint``, and its first output line."""
+    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--zenoh-listen", endpoint,
+                             "--journal", str(tmp_path / f"j{free_port()}.db"), *flags],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return proc, proc.stdout.readline()
+
+
+def _stop(proc: subprocess.Popen) -> str:
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0 and "robustloc serve: stopped cleanly" in out, out
+    return out
+
+
+def test_serve_with_foxglove_flag_logs_its_waiting_lines_and_forwards_camera_frames(tmp_path):
     """``robustloc serve --foxglove 0`` as an operator starts it: the WebSocket it prints
     serves the channels, the serve loop's "waiting for the heartbeat" line reaches the
-    Log channel, and SIGTERM stops both cleanly."""
+    Log channel, a vehicle's camera frames (``<prefix>/<id>/camera``, as the SITL
+    publishes them) arrive as CompressedImage, and SIGTERM stops both cleanly. Without
+    --foxglove the daemon does not subscribe to the frames at all."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--zenoh-listen", endpoint,
-                             "--journal", str(tmp_path / "j.db"), "--foxglove", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rng = np.random.default_rng(1)
+    frame = encode_frame(render_frame(-1.0, CAMERA, rng), FrameMeta(time=2.0, vehicle=2, camera=CAMERA, seq=4))
+    proc, first = _serve(tmp_path, endpoint, "--foxglove", "0")
     client = None
     try:
-        first = proc.stdout.readline()
         port = re.search(r"foxglove ws://127\.0\.0\.1:(\d+)", first)
         assert port, first
         client = WsClient(int(port[1]))
@@ -361,12 +396,44 @@ def test_serve_with_foxglove_flag_logs_its_waiting_lines_to_the_view(tmp_path):
                        for _t, msg in list(client.messages[fx.LOG]))
         assert wait_until(waiting_logged, 30, 0.1), client.topics()
         assert {fx.SCENE, fx.METRICS, fx.LOG} <= client.topics()
+        with open_session(ZenohSettings(connect=(endpoint,))) as vehicle:
+            camera = vehicle.declare_publisher(keys.camera("robustloc", 2))
+            topic = fx.vehicle_topic(2, "camera")
+
+            def received():   # the channel is advertised at the first frame, then subscribed
+                camera.put(frame)
+                return bool(client.messages[topic])
+            assert wait_until(received, 30, 0.05), (client.topics(), client.errors)
+            assert camera.matching_status.matching
+            camera.undeclare()
+            # the view asked for the scored candidates on every plan
+            config = query_json(vehicle, keys.service_queryable("robustloc", "config"))
+            assert config["plan_candidates"] == fx.FAN_CANDIDATES
     finally:
         if client is not None:
             client.close()
-        proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=30)
-    assert proc.returncode == 0 and "robustloc serve: stopped cleanly" in out, out
+        _stop(proc)
+    assert not client.errors, client.errors
+    img = client.latest(topic)
+    assert img["format"] in ("jpeg", "png") and img["frame_id"] == "vehicle-2/camera"
+    pixels = cv2.imdecode(np.frombuffer(base64.b64decode(img["data"]), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert pixels is not None and pixels.shape[:2] == (CAMERA.height, CAMERA.width)
+
+    # no view, no subscription: once the daemon's bearing subscriber is seen, no camera one is
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc, first = _serve(tmp_path, endpoint)
+    try:
+        assert first.startswith("robustloc serve:"), first
+        with open_session(ZenohSettings(connect=(endpoint,))) as vehicle:
+            bearing = vehicle.declare_publisher(keys.bearing("robustloc", 2))
+            camera = vehicle.declare_publisher(keys.camera("robustloc", 2))
+            assert wait_until(lambda: bearing.matching_status.matching, 20)
+            assert not camera.matching_status.matching
+            assert query_json(vehicle, keys.service_queryable("robustloc", "config"))["plan_candidates"] == 0
+            bearing.undeclare()
+            camera.undeclare()
+    finally:
+        _stop(proc)
 
 
 def test_demo_feeds_the_view_the_truth_and_the_camera(tmp_path):
