@@ -58,6 +58,7 @@ from robustloc.bridges.autopilot import (
     StatusText,
     SystemTime,
 )
+from robustloc.bridges.geodesy import geodetic_to_local
 from robustloc.graphs.archive import Rows
 
 log = logging.getLogger(__name__)
@@ -71,6 +72,8 @@ REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered bur
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
+#: two vehicles' EKF origins further apart than this (m) put their local frames apart
+ORIGINS_AGREE_M = 0.05
 
 
 class Link(enum.StrEnum):
@@ -284,6 +287,17 @@ class VehicleControl:
         if origin != vs.origin:
             log.info("vehicle %d EKF origin: %.7f, %.7f, %.1f m", vs.vehicle, *origin)
             vs.origin = origin
+            for other in self.vehicles.values():
+                if other is vs or other.origin is None:
+                    continue
+                apart = math.hypot(*geodetic_to_local(o.lat, o.lon, other.origin[0], other.origin[1]))
+                if apart > ORIGINS_AGREE_M:
+                    # each LOCAL_POSITION_NED (and each target sent back) is about its own
+                    # vehicle's origin: the estimator's one world frame would mix them
+                    self.counters["vehicle.origin_mismatch"] += 1
+                    log.warning("vehicles %d and %d have EKF origins %.2f m apart: their local frames differ and "
+                                "the estimate mixes them; give every vehicle the same origin (SET_GPS_GLOBAL_ORIGIN "
+                                "before its EKF sets one)", other.vehicle, vs.vehicle, apart)
 
     def ask_origins(self, now: float) -> None:
         """Request GPS_GLOBAL_ORIGIN (MAV_CMD_REQUEST_MESSAGE 49) of each vehicle heard for

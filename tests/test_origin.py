@@ -143,3 +143,26 @@ def test_estimates_carry_the_origin_and_the_view_maps_through_it_unless_overridd
     logs = [msg["message"] for _t, msg in clients[0].messages[fx.LOG]]
     assert any(line.startswith("map origin: the vehicles' EKF origin 48.8583701") for line in logs), logs
     assert views[0].home == last.origin and views[1].home == override
+
+
+def test_vehicles_with_ekf_origins_apart_are_reported(tmp_path):
+    """Each vehicle's LOCAL_POSITION_NED is about its own EKF origin: two origins 11 m apart
+    would mix two frames in one estimate, so the service warns and counts it."""
+    m = Mission(tmp_path, steps=2, vehicles=(1, 2))
+    apart = (("SIM_OPOS_LAT", ORIGIN[0] + 1e-4), ("SIM_OPOS_LNG", ORIGIN[1]), ("SIM_OPOS_ALT", ORIGIN[2]))
+    m.sims = [SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=4, lockstep=True, params=OPOS), session=m.pair.b),
+              SitlVehicle(PAPER.with_(start=(0.3, -0.2)), SitlConfig(vehicle=2, seed=5, lockstep=True, params=apart),
+                          session=m.pair.b)]
+    state_key = keys.service_queryable("robustloc", "state")
+    try:
+        with Service(m.config, session=m.pair.a):
+            m.start_sims()
+
+            def counted():
+                state = query_json(m.pair.b, state_key)
+                both = all(state["vehicles"][v]["origin"] for v in ("1", "2"))
+                return both and state["counters"].get("vehicle.origin_mismatch", 0) >= 1
+            assert wait_until(counted, 30, 0.2), query_json(m.pair.b, state_key)["counters"]
+        m.stop_sims()
+    finally:
+        m.close()
