@@ -244,11 +244,72 @@ done:
     return result;
 }
 
+/* update(joint, source, at, var_m, out): graphs/policy.py's predicted_update, its float
+ * path operation for operation (so the same values bit for bit): the (u_K, s) covariance
+ * ``joint`` (4, 4) after predicted bearings of ``source`` (2,) from the P positions ``at``
+ * (P, 2), each of variance var_m, in one Kalman update, symmetrised, into ``out`` (4, 4).
+ * All float64, C order. */
+static PyObject *update(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "update(joint, source, at, var_m, out)");
+        return NULL;
+    }
+    const double var_m = PyFloat_AsDouble(args[3]);
+    if (PyErr_Occurred()) return NULL;
+    Py_buffer v[4];
+    const int idx[4] = {0, 1, 2, 4};
+    int got = 0;
+    for (; got < 4; got++)
+        if (get(args[idx[got]], &v[got], got == 3, "array") < 0) break;
+    PyObject *result = NULL;
+    if (got < 4) goto done;
+    if (v[0].len != 16 * 8 || v[1].len != 2 * 8 || v[2].len % 16 != 0 || v[3].len != 16 * 8) {
+        PyErr_SetString(PyExc_ValueError, "update: joint and out must be 4x4, source 2, at (P, 2)");
+        goto done;
+    }
+    const double *p = v[0].buf, *src = v[1].buf, *at = v[2].buf;
+    double *out = v[3].buf;
+    const Py_ssize_t n = v[2].len / 16;
+    double y11 = 0.0, y12 = 0.0, y22 = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double dx = src[0] - at[2 * i], dy = src[1] - at[2 * i + 1];
+        const double r2 = dx * dx + dy * dy;
+        const double gx = -dy / r2, gy = dx / r2;
+        y11 += gx * gx;
+        y12 += gx * gy;
+        y22 += gy * gy;
+    }
+    y11 /= var_m;
+    y12 /= var_m;
+    y22 /= var_m;
+    const double p11 = p[10], p12 = p[11], p22 = p[15];
+    const double a11 = 1.0 + y11 * p11 + y12 * p12, a12 = y11 * p12 + y12 * p22;
+    const double a21 = y12 * p11 + y22 * p12, a22 = 1.0 + y12 * p12 + y22 * p22;
+    const double det = a11 * a22 - a12 * a21;
+    const double k[2][2] = {{(a22 * y11 - a12 * y12) / det, (a22 * y12 - a12 * y22) / det},
+                            {(a11 * y12 - a21 * y11) / det, (a11 * y22 - a21 * y12) / det}};
+    double kc[4][2], o[4][4];
+    for (int i = 0; i < 4; i++)
+        for (int j = 0; j < 2; j++) kc[i][j] = p[4 * i + 2] * k[0][j] + p[4 * i + 3] * k[1][j];
+    for (int i = 0; i < 4; i++)
+        for (int j = 0; j < 4; j++) o[i][j] = p[4 * i + j] - (kc[i][0] * p[4 * j + 2] + kc[i][1] * p[4 * j + 3]);
+    for (int i = 0; i < 4; i++)
+        for (int j = 0; j < 4; j++) out[4 * i + j] = 0.5 * (o[i][j] + o[j][i]);
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    for (int a = 0; a < got; a++) PyBuffer_Release(&v[a]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"choose", (PyCFunction)(void (*)(void))choose, METH_FASTCALL,
      "choose(cos, sin, out, family, name, maximise, terms, guard) -> (best allowed, best, allowed count)"},
     {"leg", (PyCFunction)(void (*)(void))leg, METH_FASTCALL,
      "leg(cos, sin, out, name, terms, points, weights, priors, horizon): each hypothesis' leg criterion into out (J, n)"},
+    {"update", (PyCFunction)(void (*)(void))update, METH_FASTCALL,
+     "update(joint, source, at, var_m, out): the (u_K, s) covariance after predicted bearings from at, into out"},
     {NULL, NULL, 0, NULL},
 };
 

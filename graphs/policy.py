@@ -53,7 +53,8 @@ import numpy as np
 from robustloc.errors import InputError
 from robustloc.graphs.criteria import NAMES, parse_criterion
 from robustloc.graphs.guard import DEFAULT_GUARD, NO_GUARD
-from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, wrap_angle
+from robustloc.graphs.models import MotionNoise, azimuth, wrap_angle
+from robustloc.graphs import planner as _planner
 from robustloc.graphs.planner import EXPECTATION_HYPOTHESES, PlannerState, plan_heading
 
 #: bearings scored ahead by the lookahead and expected families (graphs.planner.lookahead_scores,
@@ -252,19 +253,36 @@ def predicted_update(joint: np.ndarray, source: np.ndarray, at, sigma: float) ->
     Kalman update of all P at once, O(1) in P beyond one gradient each. With
     ``Y = sum_i g_i g_i^T / sigma^2`` (what the bearings tell about s) and C = P[:, s],
     ``P+ = P - C (I + Y P_ss)^-1 Y C^T`` (the push-through form of
-    ``P - P H^T (H P H^T + sigma^2 I)^-1 H P`` with H = [0, G])."""
-    g = azimuth_gradient(source, np.asarray(at, dtype=float).reshape(-1, 2))   # (P, 2)
-    (y11, y12), (_, y22) = ((g.T @ g) / sigma**2).tolist()
-    (p11, p12), (_, p22) = joint[2:, 2:].tolist()
-    # (I + Y P_ss)^-1 Y on floats (2x2, closed form)
+    ``P - P H^T (H P H^T + sigma^2 I)^-1 H P`` with H = [0, G]), symmetrised. On floats,
+    or in one call of the planner's compiled kernel (graphs/_plankernel.c ``update``, the
+    same operations in the same order: the same values bit for bit)."""
+    joint = np.ascontiguousarray(joint, dtype=float)
+    source = np.ascontiguousarray(source, dtype=float)
+    at = np.ascontiguousarray(at, dtype=float).reshape(-1, 2)
+    var_m = float(sigma) ** 2
+    if _planner._kernel is not None:
+        out = np.empty((4, 4))
+        _planner._kernel.update(joint, source, at, var_m, out)
+        return out
+    sx, sy = float(source[0]), float(source[1])
+    y11 = y12 = y22 = 0.0
+    for ux, uy in at.tolist():
+        dx, dy = sx - ux, sy - uy
+        r2 = dx * dx + dy * dy
+        gx, gy = -dy / r2, dx / r2                      # models.azimuth_gradient
+        y11, y12, y22 = y11 + gx * gx, y12 + gx * gy, y22 + gy * gy
+    y11, y12, y22 = y11 / var_m, y12 / var_m, y22 / var_m
+    p = joint.tolist()
+    p11, p12, p22 = p[2][2], p[2][3], p[3][3]
+    # (I + Y P_ss)^-1 Y (2x2, closed form), then C times it
     a11, a12 = 1.0 + y11 * p11 + y12 * p12, y11 * p12 + y12 * p22
     a21, a22 = y12 * p11 + y22 * p12, 1.0 + y12 * p12 + y22 * p22
     det = a11 * a22 - a12 * a21
-    gain = np.array([[a22 * y11 - a12 * y12, a22 * y12 - a12 * y22],
-                     [a11 * y12 - a21 * y11, a11 * y22 - a21 * y12]]) / det
-    c = joint[:, 2:]
-    out = joint - c @ gain @ c.T
-    return 0.5 * (out + out.T)
+    k = ((a22 * y11 - a12 * y12) / det, (a22 * y12 - a12 * y22) / det), \
+        ((a11 * y12 - a21 * y11) / det, (a11 * y22 - a21 * y12) / det)
+    kc = [[row[2] * k[0][j] + row[3] * k[1][j] for j in (0, 1)] for row in p]
+    o = [[p[i][j] - (kc[i][0] * p[j][2] + kc[i][1] * p[j][3]) for j in range(4)] for i in range(4)]
+    return np.array([[0.5 * (o[i][j] + o[j][i]) for j in range(4)] for i in range(4)])
 
 
 def _baseline(know: Knowledge, rule: Rule, rng: np.random.Generator | None) -> Decision:

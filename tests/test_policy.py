@@ -189,6 +189,33 @@ def test_pending_moves_are_predicted_bearings():
     assert next_heading(k0, "posterior-d").score != next_heading(k1, "posterior-d").score
 
 
+
+def test_pending_update_compiled_is_the_float_path_bit_for_bit(monkeypatch):
+    """graphs/_plankernel.c's ``update`` is predicted_update's float path bit for bit (random
+    joints, sources and 1 to 12 pending positions), and the same update as the numpy matrix
+    form of its docstring to rounding."""
+    from robustloc.graphs import planner
+
+    kernel = planner._kernel
+    assert kernel is not None, "graphs/_plankernel.c is not built: pip install -e . (make venv)"
+    rng = np.random.default_rng(9)
+    for p in range(1, 13):
+        a = rng.normal(size=(4, 4))
+        joint = a @ a.T * 1e-3 + np.eye(4) * 1e-4 + np.triu(rng.normal(size=(4, 4))) * 1e-18   # not exactly symmetric
+        src = rng.uniform(-1.0, 1.0, 2)
+        at = src + rng.uniform(-2.0, 2.0, (p, 2))
+        sigma = float(rng.uniform(0.01, 0.3))
+        monkeypatch.setattr(planner, "_kernel", kernel)
+        compiled = predicted_update(joint, src, at, sigma)
+        monkeypatch.setattr(planner, "_kernel", None)
+        floats = predicted_update(joint, src, at, sigma)
+        assert np.array_equal(compiled, floats) and np.array_equal(compiled, compiled.T)
+        g = azimuth_gradient(src, at)
+        y = g.T @ g / sigma**2
+        c = joint[:, 2:]
+        ref = joint - c @ np.linalg.solve(np.eye(2) + y @ joint[2:, 2:], y) @ c.T
+        assert np.abs(compiled - 0.5 * (ref + ref.T)).max() <= 1e-12 * np.abs(joint).max()
+
 # --- the service's worker and the comparison choose the same heading ---------------------
 
 class Outputs:
