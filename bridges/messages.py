@@ -105,10 +105,14 @@ def _reject_constant(name: str) -> float:
     raise MessageError(f"non-finite number {name} is not allowed in a message")
 
 
+#: one decoder made once (json.loads with an option builds a new JSONDecoder on every call)
+_DECODE = json.JSONDecoder(parse_constant=_reject_constant).decode
+
+
 def _loads(data: bytes | bytearray | memoryview | str, kind: str) -> dict[str, Any]:
     try:
         text = data if isinstance(data, str) else bytes(data).decode("utf-8")
-        obj = json.loads(text, parse_constant=_reject_constant)
+        obj = _DECODE(text)
     except UnicodeDecodeError as exc:
         raise MessageError(f"{kind}: payload is not UTF-8: {exc}") from exc
     except json.JSONDecodeError as exc:

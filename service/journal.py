@@ -83,6 +83,10 @@ class JournalError(RobustlocError):
 
 Row = tuple[str, "int | None", str]
 
+#: a row's JSON (sorted keys, no NaN, compact), one encoder made once: json.dumps with
+#: these options builds a new JSONEncoder on every call, on the step's critical path
+_ROW_JSON = json.JSONEncoder(sort_keys=True, allow_nan=False, separators=(",", ":")).encode
+
 
 class Durable:
     """One submitted request of a :class:`Journal`: its result once the writer process has
@@ -262,7 +266,7 @@ class Journal:
     def _row(kind: str, vehicle: int | None, payload: dict[str, Any]) -> Row:
         if kind not in KINDS:
             raise ValueError(f"unknown journal kind {kind!r}")
-        return (kind, vehicle, json.dumps(payload, sort_keys=True, allow_nan=False, separators=(",", ":")))
+        return (kind, vehicle, _ROW_JSON(payload))
 
     def append(self, kind: str, payload: dict[str, Any], vehicle: int | None = None) -> int:
         """Write one event durably and return its sequence number."""
