@@ -6,11 +6,15 @@ A step = estimator update (one odometry step + one bearing) + the (pose, source)
 marginal + planning over 360 candidates (the service's work per bearing). One
 :class:`GraphEstimator` per size is grown to that many steps on the paper-2016 scenario
 (circle at ~1 m), then all sizes take ``--timed`` steps in turn, so machine load hits
-them alike. The same step at 1000 is also done the batch way: a Levenberg-Marquardt
-solve of the whole graph (warm-started at the previous solution) and ``gtsam.Marginals``,
-with GTSAM's native factors (``BetweenFactorPose2`` odometry, ``BearingFactor2D``
-bearings in the body frame): a fair batch, all C++. The batch with the project's Python
-factors (world-frame azimuth, world-frame odometry) is timed beside it for reference.
+them alike. The planning is the service's decision (``knowledge_from_estimator`` and
+``next_heading``, as ``ServiceCore.plan``). The same step at 1000 is also done the batch
+way: a Levenberg-Marquardt solve of the whole graph (warm-started at the previous
+solution) and ``gtsam.Marginals``, with GTSAM's native factors (``BetweenFactorPose2``
+odometry, ``BearingFactor2D`` bearings in the body frame): a fair batch, all C++. Batch and
+incremental steps at 1000 alternate, one each (each follows one of the other). The batch
+with the project's Python factors (world-frame azimuth, world-frame odometry) is timed
+after them for reference (a second of allocation per step, it would otherwise sit
+between them and leave the incremental step's data out of cache).
 
 Last line: ``{"step_ms": {"100": ..., "1000": ..., "10000": ...},
 "growth_10000_vs_100": ..., "batch_vs_incremental_at_1000": ... (native batch),
@@ -31,9 +35,8 @@ import numpy as np
 from robustloc.graphs.archive import floored_step_covariance
 from robustloc.graphs.estimator import SOURCE_KEY, EstimatorConfig, GraphEstimator, pose_key
 from robustloc.graphs.factors import azimuth_factor, body_bearing_factor, odometry_factor
-from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import MotionNoise, azimuth, motion_step, wrap_angle
-from robustloc.graphs.planner import PlannerState, plan_heading
+from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
 
 SOURCE = np.array([0.0, 1.0])
 BOUND = math.radians(10.0)
@@ -77,10 +80,11 @@ class Step:
         return time.perf_counter() - t0
 
     def plan(self) -> float:
-        joint = self.est.joint_covariance(1)
-        pos, az = self.est.bearing_arrays()
-        state = PlannerState(pos, az, self.snap.source, self.est.pose(1)[:2], 0.01, self.motion, SIGMA, 0.0, joint)
-        return plan_heading(state, self.criterion, candidates=360, guard=TrapGuard()).heading
+        """The service's decision (ServiceCore.plan's path): knowledge off the estimator,
+        then the rule (guard on, 360 candidates and the refinement)."""
+        rule = parse_rule(self.criterion)
+        know = knowledge_from_estimator(self.est, self.snap, 1, rule, step=0.01, motion=self.motion, bearing_std=SIGMA)
+        return next_heading(know, rule).heading
 
 
 def _python_graph(s: Step) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
@@ -180,10 +184,11 @@ def main() -> None:
         for _ in range(ref):
             s.step(plan=False)
     batch_t, python_t, inc_t = [], [], []
-    for _ in range(args.batch_steps):
+    for _ in range(args.batch_steps):   # native batch and incremental alternate: each step follows one of the other
         batch_t.append(batch_step(b, native=True))
-        python_t.append(batch_step(bp, native=False))
         inc_t.append(inc.step())
+    for _ in range(args.batch_steps):   # the Python-factor batch, for reference (about 1 s a step), after them
+        python_t.append(batch_step(bp, native=False))
     batch_ms, inc_ms = 1e3 * float(np.median(batch_t)), 1e3 * float(np.median(inc_t))
     python_ms = 1e3 * float(np.median(python_t))
     print(f"machine: {platform.machine()} python {platform.python_version()}; criterion {args.criterion}, "
