@@ -197,7 +197,8 @@ def main() -> None:
     for n in sizes:
         print(f"{n:>12} {med[n]:>14.3f} {1e3 * np.percentile(times[n], 90):>8.3f}")
     print(f"at {ref}: incremental {inc_ms:.3f} ms, batch LM + Marginals {batch_ms:.1f} ms with native factors, "
-          f"{python_ms:.1f} ms with the project's ({args.batch_steps} steps each, interleaved)")
+          f"{python_ms:.1f} ms with the project's ({args.batch_steps} steps each; native batch and incremental "
+          f"alternating, the Python-factor batch after them)")
     hi, lo = sizes[-1], sizes[0]
     print(json.dumps({"step_ms": {str(n): round(med[n], 4) for n in sizes},
                       f"growth_{hi}_vs_{lo}": round(med[hi] / med[lo], 3),

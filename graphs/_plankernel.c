@@ -21,6 +21,9 @@
  *   posterior:      e00, e01, e11, d00, d01, d10, d11, g00, g01, g11, var_m
  * guard (float64): los_on, cos_los, sin_los, threshold, radius, d0x, d0y, step, range_now
  *   (los_on 0 and radius 0: the guard allows every heading)
+ *
+ * Also here: leg (the expected family's leg recursion) and update (the other vehicles'
+ * pending bearings in one Kalman update), each described where it is defined below.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
