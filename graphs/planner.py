@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, partial
 
 import numpy as np
 
@@ -544,6 +544,34 @@ def past_bearing_covariance(sources, positions, bearing_std: float, prior_range:
     return np.linalg.inv(info)
 
 
+def relative_polar_covariance(state: PlannerState) -> np.ndarray:
+    """Covariance (2x2) of the robot-source relative position d = s - u_K in modified polar
+    coordinates (bearing, rad; inverse range, 1/m), first order: ``C = E + U U^T`` (E of the
+    joint, U U^T the paper's uncertainty of eq. 15 when J_x^T J_x is regular) through the
+    Jacobian of (atan2(d_y, d_x), 1 / |d|). Cached on the state."""
+    cache = state.__dict__.get("_relative_polar_covariance")
+    if cache is not None:
+        return cache
+    if state.joint_cov is None:
+        raise InputError("the expected family needs PlannerState.joint_cov (4x4 of u_K, s)")
+    d0 = state.source - state.current
+    rho = float(math.hypot(d0[0], d0[1]))
+    cov = _joint(state)["e"]
+    if np.all(np.isfinite(state.uncertainty_covariance)):
+        cov = cov + state.uncertainty_covariance
+    jac = np.array([[-d0[1] / rho**2, d0[0] / rho**2], [-d0[0] / rho**3, -d0[1] / rho**3]])   # d(beta, 1/rho)/dd
+    cache = jac @ cov @ jac.T
+    state.__dict__["_relative_polar_covariance"] = cache       # cache only; the state stays immutable
+    return cache
+
+
+def relative_range_std(state: PlannerState) -> float:
+    """The relative range uncertainty std(rho) / rho of the source seen from u_K (first order:
+    rho_hat times the std of the inverse range, :func:`relative_polar_covariance`)."""
+    d0 = state.source - state.current
+    return float(math.hypot(d0[0], d0[1])) * math.sqrt(max(float(relative_polar_covariance(state)[1, 1]), 0.0))
+
+
 def expectation_hypotheses(state: PlannerState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The expected family's hypotheses: relative positions d_j (5, 2), weights (5,), and
     each one's prior joint covariance of (u_K, s) (5, 4, 4). Cached on the state.
@@ -561,15 +589,9 @@ def expectation_hypotheses(state: PlannerState) -> tuple[np.ndarray, np.ndarray,
     cache = state.__dict__.get("_expectation_hypotheses")
     if cache is not None:
         return cache
-    if state.joint_cov is None:
-        raise InputError("the expected family needs PlannerState.joint_cov (4x4 of u_K, s)")
     d0 = state.source - state.current
     rho = float(math.hypot(d0[0], d0[1]))
-    cov = _joint(state)["e"]
-    if np.all(np.isfinite(state.uncertainty_covariance)):
-        cov = cov + state.uncertainty_covariance
-    jac = np.array([[-d0[1] / rho**2, d0[0] / rho**2], [-d0[0] / rho**3, -d0[1] / rho**3]])   # d(beta, 1/rho)/dd
-    polar, weights = sigma_points_2d([math.atan2(d0[1], d0[0]), 1.0 / rho], jac @ cov @ jac.T)
+    polar, weights = sigma_points_2d([math.atan2(d0[1], d0[0]), 1.0 / rho], relative_polar_covariance(state))
     inv_range = np.maximum(polar[:, 1], 1.0 / (MAX_RANGE_FACTOR * rho))
     points = np.stack([np.cos(polar[:, 0]), np.sin(polar[:, 0])], axis=1) / inv_range[:, None]
     past = past_bearing_covariance(np.vstack([state.source, state.current + points]), state.positions,
@@ -581,7 +603,36 @@ def expectation_hypotheses(state: PlannerState) -> tuple[np.ndarray, np.ndarray,
     return cache
 
 
-def expected_scores(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
+#: the adaptive family's horizon grows from the base horizon, while the relative range std
+#: (:func:`relative_range_std`) is above ADAPTIVE_RANGE_STD[0], to the longest leg once it is
+#: below ADAPTIVE_RANGE_STD[1], linearly in between
+ADAPTIVE_RANGE_STD = (0.5, 0.2)
+#: without a known mission end, the longest leg reaches ADAPTIVE_REACH x the estimated range
+ADAPTIVE_REACH = 2.0
+
+
+def adaptive_leg(state: PlannerState, steps_left: int | None, base: int) -> tuple[int, int, int]:
+    """The adaptive family's leg: (scored bearings, block, steps of the leg).
+
+    The leg is ``base`` steps while the range is unresolved and grows, as the relative
+    range std falls through :data:`ADAPTIVE_RANGE_STD`, to the longest leg: the steps left
+    in the mission (``steps_left``, this one included), or without a known end (None)
+    enough to reach ADAPTIVE_REACH x the estimated range. A leg never runs past the
+    mission's end. It is scored in at most ``base`` blocks (:func:`leg_scores`), so a plan
+    costs what a leg of ``base`` bearings costs whatever its length.
+    """
+    d0 = state.source - state.current
+    rho = float(math.hypot(d0[0], d0[1]))
+    longest = math.ceil(ADAPTIVE_REACH * rho / state.step) if steps_left is None else int(steps_left)
+    longest = max(1, min(longest, 1000 * base))
+    hi, lo = ADAPTIVE_RANGE_STD
+    grow = min(max((hi - relative_range_std(state)) / (hi - lo), 0.0), 1.0)
+    steps = min(longest, max(base, round(base + grow * (longest - base))))
+    block = -(-steps // base)
+    return max(1, steps // block), block, steps
+
+
+def expected_scores(state: PlannerState, headings, horizon: int, names=NAMES, block: int = 1) -> dict[str, np.ndarray]:
     """Posterior criteria after ``horizon`` bearings along a straight leg, *expected* over
     where the source may be (fast path of the expected family): :func:`leg_scores` over the
     hypotheses of :func:`expectation_hypotheses`.
@@ -589,12 +640,13 @@ def expected_scores(state: PlannerState, headings, horizon: int, names=NAMES) ->
     So a path is worth what it is worth on average over the source's hypotheses: a leg that
     is informative only if s_hat is exact (down the line of sight onto a wrong estimate,
     closing in on it) scores what it scores on the hypotheses beside and beyond it, where
-    it tells little.
+    it tells little. ``block``: see :func:`leg_scores`.
     """
-    return leg_scores(state, headings, horizon, *expectation_hypotheses(state), names)
+    return leg_scores(state, headings, horizon, *expectation_hypotheses(state), names, block=block)
 
 
-def leg_scores(state: PlannerState, headings, horizon: int, points, weights, priors, names=NAMES) -> dict[str, np.ndarray]:
+def leg_scores(state: PlannerState, headings, horizon: int, points, weights, priors, names=NAMES,
+               block: int = 1) -> dict[str, np.ndarray]:
     """Expected posterior criteria of straight legs under weighted hypotheses (vectorised).
 
     For candidate alpha and hypothesis j (relative position d_j = s - u_K, (J, 2); weight
@@ -609,14 +661,28 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
     makes a bearing taken within the relative uncertainty of the source worth little, as it
     is to a Gaussian estimator. Score: ``sum_j w_j crit(P_ss^(j))``. All candidates x
     hypotheses in one expression per step; O(H J) per candidate.
+
+    ``block`` > 1 scores a leg of ``horizon * block`` steps in ``horizon`` blocks: block k
+    is ``block`` steps (odometry covariance ``block Q(alpha)``) ending at
+    ``u_K + k block r e_alpha``, where ``block`` bearings are taken at once (variance
+    ``sigma_m^2 / block``; the second-order term, an error of the common geometry, is not
+    divided). So a long leg costs what ``horizon`` bearings cost; block = 1 is the
+    bearing-by-bearing recursion.
     """
     names = check_criterion_names(names)
+    if isinstance(block, bool) or not isinstance(block, int) or block < 1:
+        raise InputError(f"block must be an integer >= 1, got {block!r}")
     a = np.asarray(headings, dtype=float).reshape(-1)
     points, weights, priors = (np.ascontiguousarray(x, dtype=float) for x in (points, weights, priors))
     floor = 1e-24 * max(float(np.sum((state.source - state.current) ** 2)), state.step ** 2)
+    step, var_m, var_scale = state.step, state.bearing_std ** 2, 1.0
+    if block > 1:
+        step, var_m, var_scale = block * step, var_m / block, float(block)
     if _kernel is not None:      # the same recursion compiled (graphs/_plankernel.c), bit for bit
         terms = np.array([(state.step * state.motion.step_rel_std) ** 2, (state.step * state.motion.heading_std) ** 2,
-                          state.step, state.bearing_std ** 2, floor])
+                          step, var_m, floor])
+        if block > 1:
+            terms[:2] *= var_scale
         cos_a, sin_a = np.cos(a), np.sin(a)
         out = {}
         for name in names:
@@ -626,17 +692,18 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
         return out
     cos_a, sin_a = np.cos(a)[:, None], np.sin(a)[:, None]
     q11, q12, q22 = state.motion.step_covariance_terms(cos_a, sin_a, state.step)    # (n, 1)
+    if block > 1:
+        q11, q12, q22 = var_scale * q11, var_scale * q12, var_scale * q22
     # P entry-major, (4, 4, n, J): every entry one contiguous array over candidates x hypotheses
     p = np.array(np.broadcast_to(priors.transpose(1, 2, 0)[:, :, None, :], (4, 4, a.size, points.shape[0])))
-    var_m = state.bearing_std ** 2
     px, py = points[None, :, 0], points[None, :, 1]
     for k in range(1, horizon + 1):
         p[0, 0] += q11
         p[0, 1] += q12
         p[1, 0] += q12
         p[1, 1] += q22
-        dx = px - (k * state.step) * cos_a                                  # d_j - k r e_alpha (n, J)
-        dy = py - (k * state.step) * sin_a
+        dx = px - (k * step) * cos_a                                        # d_j - k r e_alpha (n, J)
+        dy = py - (k * step) * sin_a
         inv_rho2 = 1.0 / np.maximum(dx * dx + dy * dy, floor)
         gx, gy = -dy * inv_rho2, dx * inv_rho2
         dd = p[:, 2:] - p[:, :2]                                            # P h^T = (P_.s - P_.u) g
@@ -668,7 +735,8 @@ def scorer_for(base, horizon: int, lookahead):
 
 
 def plan_heading(state: PlannerState, criterion="uncertainty-d", candidates: int = 360, refine: bool = True,
-                 guard: TrapGuard | None = None, horizon: int = 1, expectation: bool = False) -> PlanResult:
+                 guard: TrapGuard | None = None, horizon: int = 1, expectation: bool = False,
+                 block: int = 1) -> PlanResult:
     """Choose the next heading alpha_{K+1} (rad, world) by the predicted criterion (fast path).
 
     ``criterion``: a Criterion or key like "uncertainty-d"; ``candidates``: grid size over
@@ -677,9 +745,16 @@ def plan_heading(state: PlannerState, criterion="uncertainty-d", candidates: int
     ``horizon``: for the posterior family, score the source covariance after that many
     steps along each candidate heading (:func:`lookahead_scores`); 1 = greedy one step;
     ``expectation``: with horizon > 1, score that leg by :func:`expected_scores` instead
-    (odometry noise, robot-source correlation, expectation over the relative position).
+    (odometry noise, robot-source correlation, expectation over the relative position);
+    ``block``: with ``expectation``, each of the ``horizon`` scored bearings stands for
+    ``block`` steps and bearings (:func:`leg_scores`; :func:`adaptive_leg` chooses both).
     """
-    ahead = expected_scores if expectation else lookahead_scores
+    if block != 1:
+        if not expectation:
+            raise InputError("block > 1 needs expectation=True (graphs.planner.leg_scores)")
+        ahead = partial(expected_scores, block=block)
+    else:
+        ahead = expected_scores if expectation else lookahead_scores
     return plan_with_scorer(state, criterion, candidates, refine, guard, scorer_for(candidate_scores, horizon, ahead),
                  horizon)
 

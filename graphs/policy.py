@@ -54,17 +54,25 @@ from robustloc.errors import InputError
 from robustloc.graphs.criteria import NAMES, parse_criterion
 from robustloc.graphs.guard import DEFAULT_GUARD, NO_GUARD
 from robustloc.graphs.models import MotionNoise, azimuth, azimuth_gradient, wrap_angle
-from robustloc.graphs.planner import EXPECTATION_HYPOTHESES, PlannerState, plan_heading
+from robustloc.graphs.planner import EXPECTATION_HYPOTHESES, PlannerState, adaptive_leg, plan_heading
 
 #: bearings scored ahead by the lookahead and expected families (graphs.planner.lookahead_scores,
 #: expected_scores)
 LOOKAHEAD_HORIZON = 20
-FAMILIES = ("identification", "uncertainty", "posterior", "lookahead", "expected")
-#: families that score a leg of LOOKAHEAD_HORIZON bearings with posterior criteria
-AHEAD_FAMILIES = ("lookahead", "expected")
+FAMILIES = ("identification", "uncertainty", "posterior", "lookahead", "expected", "adaptive")
+#: families that score a leg of LOOKAHEAD_HORIZON bearings with posterior criteria (the
+#: adaptive family's leg is longer, scored in LOOKAHEAD_HORIZON blocks)
+AHEAD_FAMILIES = ("lookahead", "expected", "adaptive")
+#: families that score their leg expected over hypotheses of the source (planner.expected_scores)
+EXPECTED_FAMILIES = ("expected", "adaptive")
 #: families the trap guard never binds
-UNGUARDED_FAMILIES = ("identification", "paper", "expected")
+UNGUARDED_FAMILIES = ("identification", "paper", "expected", "adaptive")
 BASELINES = ("random", "straight", "circle")
+#: the adaptive family's heading before it can plan (no usable estimate, or no source in the
+#: graph yet): turned this far (rad) from perpendicular to the latest bearing toward the
+#: source, so it closes in at cos(pi/4) of the speed while the bearing still changes at
+#: sin(pi/4) of the perpendicular rate
+APPROACH_ANGLE = math.pi / 4
 #: the paper's rule as published: uncertainty-d on the unscaled U of eq. 15, never guarded.
 #: Its U U^T = A^-1 J_x^T W J_x A^-1 with W = diag(|n_k|^2) = diag(1 + rho_k^2 + 1) (j_k is a
 #: unit vector), which is the scaled U of graphs.criteria with no motion noise,
@@ -78,7 +86,7 @@ RULES: tuple[str, ...] = (
     "posterior-d", "posterior-a", "posterior-e",
     "lookahead-d", "lookahead-a", "lookahead-e",
     "paper-uncertainty-d",
-    "expected-d", "expected-a",
+    "expected-d", "expected-a", "adaptive-d",
     "random", "straight", "circle",
 )
 FALLBACK = "identification-d"
@@ -111,19 +119,21 @@ class Rule:
 
     @cached_property
     def family(self) -> str:
-        """"identification" / "uncertainty" / "posterior" / "lookahead" / "expected" / "paper" / "baseline"."""
+        """"identification" / "uncertainty" / "posterior" / "lookahead" / "expected" / "adaptive" /
+        "paper" / "baseline"."""
         return "baseline" if self.name in BASELINES else self.name.partition("-")[0]
 
     @cached_property
     def horizon(self) -> int:
-        """Bearings scored ahead: LOOKAHEAD_HORIZON for the lookahead and expected families, else 1."""
+        """Bearings scored ahead: LOOKAHEAD_HORIZON for the lookahead, expected and adaptive
+        families (the adaptive one's, each a block of steps: planner.adaptive_leg), else 1."""
         return LOOKAHEAD_HORIZON if self.family in AHEAD_FAMILIES else 1
 
     @cached_property
     def scored_bearings(self) -> int:
         """Predicted bearings scored per candidate heading: the horizon, times the
         EXPECTATION_HYPOTHESES of the expected family (the planner's work per candidate)."""
-        return self.horizon * (EXPECTATION_HYPOTHESES if self.family == "expected" else 1)
+        return self.horizon * (EXPECTATION_HYPOTHESES if self.family in EXPECTED_FAMILIES else 1)
 
     @cached_property
     def criterion(self):
@@ -195,7 +205,9 @@ class Knowledge:
     bearing, None before it has one; first_azimuth: its first bearing (baselines);
     step_index: its steps so far; pending (P, 2): the other vehicles' targets not yet
     measured; step, motion, bearing_std (rad), model_sigma (m): the mission model;
-    reference_range: the circle baseline's radius, m (None: the range to the estimate).
+    reference_range: the circle baseline's radius, m (None: the range to the estimate);
+    steps_left: the steps this vehicle has left in its mission, this one included (None: no
+    known end; the adaptive family's longest leg, planner.adaptive_leg).
     """
 
     positions: np.ndarray
@@ -214,6 +226,7 @@ class Knowledge:
     model_sigma: float = 0.0
     pending: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     reference_range: float | None = None
+    steps_left: int | None = None
     #: the arrays are the estimator's (finite float64, the shapes above; set by
     #: knowledge_from_estimator): the planner's state skips its O(K) checks
     from_estimator: bool = field(default=False, repr=False, compare=False)
@@ -224,7 +237,8 @@ class Decision:
     """A chosen heading (rad, world, wrapped to (-pi, pi]), the score of the criterion used
     (nan for baselines and fallbacks), the criterion actually used ("" for baselines), and
     how it was chosen: "plan", "warmup" (the guard's warm-up criterion), "fallback-heading",
-    "fallback-perpendicular", "fallback-identification" or "baseline"."""
+    "fallback-perpendicular", "fallback-identification", "fallback-approach" (the adaptive
+    family before it can plan) or "baseline"."""
 
     heading: float
     score: float
@@ -295,6 +309,9 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
         return _baseline(know, rule, rng)
     if know.own_azimuth is None:
         return Decision(wrap_angle(know.heading), math.nan, FALLBACK, "fallback-heading")
+    if rule.family == "adaptive" and (know.joint_cov is None or not usable_estimate(know)):
+        return Decision(wrap_angle(know.own_azimuth - math.pi / 2 + APPROACH_ANGLE), math.nan, FALLBACK,
+                        "fallback-approach")
     if not usable_estimate(know):
         return Decision(wrap_angle(know.own_azimuth - math.pi / 2), math.nan, FALLBACK, "fallback-perpendicular")
     crit, mode = rule.criterion, "plan"
@@ -317,9 +334,12 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     build = PlannerState.from_checked if know.from_estimator else PlannerState
     state = build(positions, azimuths, source, know.current, know.step, weights["motion"],
                   weights["bearing_std"], weights["model_sigma"], joint)
+    block = 1
+    if rule.family == "adaptive" and joint is not None:
+        horizon, block, _ = adaptive_leg(state, know.steps_left, horizon)
     res = plan_heading(state, crit, candidates=rule.candidates, refine=rule.refine,
                        guard=DEFAULT_GUARD if guarded else NO_GUARD, horizon=horizon,
-                       expectation=rule.family == "expected")
+                       expectation=rule.family in EXPECTED_FAMILIES, block=block)
     if mode == "plan" and res.criterion.key != crit.key:
         mode = "warmup"
     return Decision(float(res.heading), float(res.score), res.criterion.key, mode)
@@ -342,12 +362,13 @@ def _own_bearings(vehicles: np.ndarray, vehicle: int, window: int = 64) -> tuple
 
 def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, step: float, motion: MotionNoise,
                              bearing_std: float, model_sigma: float = 0.0, pending=(),
-                             reference_range: float | None = None) -> Knowledge:
+                             reference_range: float | None = None, steps_left: int | None = None) -> Knowledge:
     """What ``vehicle`` knows, read off an estimator (graphs.estimator) the one way the
     service and the comparison both use: its bearing arrays, its latest pose estimate, the
     source estimate of ``snapshot`` (the estimator's last EstimateSnapshot, or None), the
     (u_K, s) joint covariance when the rule needs it, and the vehicle's own first and
-    latest bearings. ``pending``: the other vehicles' targets (P, 2) not yet measured."""
+    latest bearings. ``pending``: the other vehicles' targets (P, 2) not yet measured;
+    ``steps_left``: the vehicle's steps left in the mission, this one included (None: no known end)."""
     rule = parse_rule(rule)
     positions, azimuths = est.bearing_arrays()
     pose = est.pose(vehicle)
@@ -361,8 +382,10 @@ def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, s
     pending = np.array(pending, dtype=float).reshape(-1, 2)
     if not np.isfinite(pending).all():
         raise InputError("pending targets must be finite")
+    if steps_left is not None and (isinstance(steps_left, bool) or not isinstance(steps_left, int) or steps_left < 1):
+        raise InputError(f"steps_left must be None or an integer >= 1, got {steps_left!r}")
     return Knowledge(positions=positions, azimuths=azimuths, current=pose[:2], heading=float(pose[2]), source=source,
                      joint_cov=joint, own_position=own_pos, own_azimuth=own_az, first_azimuth=first_az,
                      step_index=len(est.tracks[vehicle].steps), step=float(step), motion=motion,
                      bearing_std=float(bearing_std), model_sigma=float(model_sigma), pending=pending,
-                     reference_range=reference_range, from_estimator=True)
+                     reference_range=reference_range, steps_left=steps_left, from_estimator=True)

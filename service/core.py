@@ -268,7 +268,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         sc = self.mission_model
         know = knowledge_from_estimator(self.est, self.snapshot, vs.vehicle, rule, step=self._step(),
                                         motion=sc.motion_noise, bearing_std=sc.bearing_std,
-                                        model_sigma=sc.model_sigma, pending=pending)
+                                        model_sigma=sc.model_sigma, pending=pending,
+                                        steps_left=max(c.max_steps - vs.steps, 1) if c.max_steps else None)
         dec = next_heading(know, rule, self._rule_rng if rng is None else rng)
         label = dec.used if dec.mode in ("plan", "warmup", "fallback-identification") else dec.mode
         return dec.heading, label or rule.name, dec.score

@@ -165,7 +165,8 @@ def simulate_run(spec: RunSpec) -> RunResult:
                                  initial_range=initial_range, horizon=oracle_horizon(spec.strategy, spec.steps - k + 1), candidates=spec.candidates)
         elif not crash:
             know = knowledge_from_estimator(est, snap, 1, rule, step=step, motion=motion, bearing_std=scn.bearing_std,
-                                            model_sigma=scn.model_sigma, reference_range=initial_range)
+                                            model_sigma=scn.model_sigma, reference_range=initial_range,
+                                            steps_left=spec.steps - k + 1)
             try:
                 dec = next_heading(know, rule, rng_strategy)
             except RobustlocError:
