@@ -675,14 +675,13 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
     a = np.asarray(headings, dtype=float).reshape(-1)
     points, weights, priors = (np.ascontiguousarray(x, dtype=float) for x in (points, weights, priors))
     floor = 1e-24 * max(float(np.sum((state.source - state.current) ** 2)), state.step ** 2)
-    step, var_m, var_scale = state.step, state.bearing_std ** 2, 1.0
+    # a block's odometry: block x Q(alpha), Q's terms at the step length r sqrt(block)
+    step, var_m, q_step = state.step, state.bearing_std ** 2, state.step
     if block > 1:
-        step, var_m, var_scale = block * step, var_m / block, float(block)
+        step, var_m, q_step = block * step, var_m / block, state.step * math.sqrt(block)
     if _kernel is not None:      # the same recursion compiled (graphs/_plankernel.c), bit for bit
-        terms = np.array([(state.step * state.motion.step_rel_std) ** 2, (state.step * state.motion.heading_std) ** 2,
+        terms = np.array([(q_step * state.motion.step_rel_std) ** 2, (q_step * state.motion.heading_std) ** 2,
                           step, var_m, floor])
-        if block > 1:
-            terms[:2] *= var_scale
         cos_a, sin_a = np.cos(a), np.sin(a)
         out = {}
         for name in names:
@@ -691,9 +690,7 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
             out[name] = crit.T @ weights
         return out
     cos_a, sin_a = np.cos(a)[:, None], np.sin(a)[:, None]
-    q11, q12, q22 = state.motion.step_covariance_terms(cos_a, sin_a, state.step)    # (n, 1)
-    if block > 1:
-        q11, q12, q22 = var_scale * q11, var_scale * q12, var_scale * q22
+    q11, q12, q22 = state.motion.step_covariance_terms(cos_a, sin_a, q_step)        # (n, 1)
     # P entry-major, (4, 4, n, J): every entry one contiguous array over candidates x hypotheses
     p = np.array(np.broadcast_to(priors.transpose(1, 2, 0)[:, :, None, :], (4, 4, a.size, points.shape[0])))
     px, py = points[None, :, 0], points[None, :, 1]

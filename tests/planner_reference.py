@@ -116,13 +116,16 @@ def expectation_hypotheses_reference(state: PlannerState):
     return points, weights, priors
 
 
-def expected_scores_reference(state: PlannerState, headings, horizon: int, names=NAMES) -> dict[str, np.ndarray]:
+def expected_scores_reference(state: PlannerState, headings, horizon: int, names=NAMES,
+                              block: int = 1) -> dict[str, np.ndarray]:
     """:func:`expected_scores` rebuilt per candidate and hypothesis in batch form: the
     information matrix of (u_K, s, u_{K+1}, ..., u_{K+H}) -- the hypothesis' prior inverted,
     H odometry factors ``u_{K+k} - u_{K+k-1} ~ N(r e_alpha, Q(alpha))`` and H bearing
     factors linearised at the hypothesised relative positions, each with its variance
     sigma_m^2 + tr(H E H E) / 2 at the E of the information so far -- inverted whole (tests).
-    Needs motion noise with both bounds > 0."""
+    ``block``: each factor pair is a block of that many steps (odometry ``N(b r e_alpha, b Q)``,
+    the sum of b steps) and bearings at its end (variance ``sigma_m^2 / b + tr(H E H E) / 2``,
+    the mean of b bearings sharing one geometry). Needs motion noise with both bounds > 0."""
     points, weights, priors = expectation_hypotheses_reference(state)
     n = 4 + 2 * horizon
 
@@ -132,7 +135,7 @@ def expected_scores_reference(state: PlannerState, headings, horizon: int, names
     out: dict[str, list] = {name: [] for name in ("d", "cond", "e", "a")}
     for alpha in np.asarray(headings, dtype=float):
         e_a = np.array([math.cos(alpha), math.sin(alpha)])
-        q_inv = np.linalg.inv(state.motion.step_covariance(alpha, state.step))
+        q_inv = np.linalg.inv(block * state.motion.step_covariance(alpha, state.step))
         total = {name: 0.0 for name in out}
         for d_j, w_j, prior in zip(points, weights, priors):
             info = np.zeros((n, n))
@@ -142,7 +145,7 @@ def expected_scores_reference(state: PlannerState, headings, horizon: int, names
                 a[:, pose(k - 1)] = -np.eye(2)
                 a[:, pose(k)] = np.eye(2)
                 info += a.T @ q_inv @ a
-                d = d_j - k * state.step * e_a
+                d = d_j - k * block * state.step * e_a
                 g = azimuth_gradient(d, np.zeros(2))
                 h = np.zeros(n)
                 h[pose(k)] = -g
@@ -156,7 +159,7 @@ def expected_scores_reference(state: PlannerState, headings, horizon: int, names
                 rho2 = float(d @ d)
                 hess = np.array([[2 * d[0] * d[1], d[1] ** 2 - d[0] ** 2],
                                  [d[1] ** 2 - d[0] ** 2, -2 * d[0] * d[1]]]) / rho2**2
-                var = state.bearing_std**2 + 0.5 * np.trace(hess @ rel @ hess @ rel)
+                var = state.bearing_std**2 / block + 0.5 * np.trace(hess @ rel @ hess @ rel)
                 info += np.outer(h, h) / var
             for name, v in covariance_criteria(np.linalg.inv(info)[2:4, 2:4]).items():
                 total[name] += w_j * float(v)

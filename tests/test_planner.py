@@ -463,3 +463,101 @@ def test_expected_plan_is_fast_enough():
         plan_heading(state, "posterior-d", guard=TrapGuard.off(), horizon=20, expectation=True)
         best = min(best, time.process_time() - t0)
     assert best < 0.05, best
+
+
+# --- the adaptive family's leg: blocks of steps, a horizon that grows with the range --------
+
+@pytest.mark.parametrize("seed", range(8))
+def test_block_leg_matches_batch_reference(seed):
+    """A leg scored in blocks (each ``block`` steps with ``block Q`` of odometry, ending in
+    ``block`` bearings of one geometry) == the batch information matrix of the same factors
+    inverted whole; block = 1 is the bearing-by-bearing leg bit for bit."""
+    rng = np.random.default_rng(3000 + seed)
+    state = _expected_state(rng)
+    h = np.linspace(-np.pi, np.pi, 19)
+    horizon, block = int(rng.integers(1, 12)), int(rng.integers(2, 7))
+    fast = expected_scores(state, h, horizon, block=block)
+    ref = expected_scores_reference(state, h, horizon, block=block)
+    for name in NAMES:
+        np.testing.assert_allclose(fast[name], ref[name], rtol=1e-7, atol=0, err_msg=name)
+    one, plain = expected_scores(state, h, horizon, block=1), expected_scores(state, h, horizon)
+    for name in NAMES:
+        np.testing.assert_array_equal(one[name], plain[name])
+    with pytest.raises(InputError, match="block"):
+        expected_scores(state, h, horizon, block=0)
+    with pytest.raises(InputError, match="expectation"):
+        plan_heading(state, "posterior-d", horizon=horizon, block=2)
+
+
+def test_block_leg_kernel_is_the_numpy_path_bit_for_bit(monkeypatch):
+    from robustloc.graphs import planner
+
+    kernel = planner._kernel
+    assert kernel is not None, "graphs/_plankernel.c is not built: pip install -e . (make venv)"
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        state = _expected_state(rng)
+        hyp, horizon, block = expectation_hypotheses(state), int(rng.integers(1, 25)), int(rng.integers(2, 9))
+        legs = []
+        for k in (kernel, None):
+            monkeypatch.setattr(planner, "_kernel", k)
+            legs.append(leg_scores(state, candidate_headings(90), horizon, *hyp, block=block))
+        for name in NAMES:
+            np.testing.assert_array_equal(legs[0][name], legs[1][name])
+
+
+def _paper_state(rel_range_std: float, source=(0.0, 1.0)) -> PlannerState:
+    """paper-2016's step and noise after 60 bearings along a quarter circle of 1 m around the
+    source, the joint's source block set so that std(range) / range is ``rel_range_std`` (the
+    bearing direction 1 mm)."""
+    src = np.array(source)
+    t = np.linspace(-np.pi / 2, 0.0, 60)
+    u = src + np.stack([np.cos(t), np.sin(t)], 1)
+    d = src - u[-1]
+    rho = float(np.hypot(*d))
+    e_r, e_t = d / rho, np.array([-d[1], d[0]]) / rho
+    cov = (rel_range_std * rho) ** 2 * np.outer(e_r, e_r) + 1e-6 * np.outer(e_t, e_t)
+    joint = np.zeros((4, 4))
+    joint[:2, :2] = 1e-10 * np.eye(2)
+    joint[2:, 2:] = cov
+    return PlannerState(u, azimuth(src, u), src, u[-1], 0.01, MotionNoise(0.01, math.radians(0.1)),
+                        PAPER.bearing_std, 0.0, joint)
+
+
+def test_adaptive_leg_grows_as_the_range_is_resolved():
+    """The leg is the base horizon while std(range)/range is above ADAPTIVE_RANGE_STD[0],
+    the steps left once it is below ADAPTIVE_RANGE_STD[1], monotone in between; it never
+    runs past the mission's end, is scored in at most ``base`` blocks, and without a known
+    end reaches ADAPTIVE_REACH x the estimated range."""
+    from robustloc.graphs.planner import ADAPTIVE_RANGE_STD, ADAPTIVE_REACH, adaptive_leg, relative_range_std
+
+    hi, lo = ADAPTIVE_RANGE_STD
+    # the paper's uncertainty of eq. 15 adds to the joint's: measure what the rule sees
+    seen = [relative_range_std(_paper_state(r)) for r in (0.05, 0.9)]
+    assert seen[0] < lo < hi < seen[1]
+    assert adaptive_leg(_paper_state(0.9), 90, 20) == (20, 1, 20)
+    assert adaptive_leg(_paper_state(0.05), 90, 20) == (18, 5, 90)
+    steps = [adaptive_leg(_paper_state(r), 90, 20)[2] for r in np.linspace(0.9, 0.02, 30)]
+    assert steps == sorted(steps) and steps[0] == 20 and steps[-1] == 90 and len(set(steps)) > 5
+    for left in (1, 7, 20, 21, 333, 5000):
+        for r in (0.05, 0.3, 0.9):
+            scored, block, total = adaptive_leg(_paper_state(r), left, 20)
+            assert total <= max(left, 1) and scored <= 20 and scored * block <= total
+            assert total == min(left, 20) or r < hi
+    far = _paper_state(0.05)
+    rho = float(np.hypot(*(far.source - far.current)))
+    assert adaptive_leg(far, None, 20)[2] == math.ceil(ADAPTIVE_REACH * rho / 0.01)
+
+
+def test_block_leg_is_close_to_the_bearing_by_bearing_leg():
+    """On paper-2016's geometry a 100-step leg scored in 20 blocks of 5 chooses as the 100
+    bearings do: the chosen heading within 3 degrees and its score within 6 %, 90 % of the
+    candidates within 5 % (the legs through the source, where a block's bearings are spread
+    over a fast-changing geometry, differ most)."""
+    for rel in (0.1, 0.3):
+        state = _paper_state(rel)
+        h = candidate_headings(360)
+        blocks, full = expected_scores(state, h, 20, block=5)["d"], expected_scores(state, h, 100)["d"]
+        assert np.quantile(np.abs(blocks / full - 1), 0.9) < 0.05
+        assert abs(blocks.min() / full.min() - 1) < 0.06
+        assert abs(wrap_angle(h[np.argmin(blocks)] - h[np.argmin(full)])) < math.radians(3)
