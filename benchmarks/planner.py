@@ -16,7 +16,8 @@ against the reference (rebuild per candidate).
    The same decision with 9 other vehicles moving (their pending targets predicted as
    measured): ``plan_us_10_vehicles / plan_us_1_vehicle``, and against one other moving
    (``plan_us_10_vehicles / plan_us_2_vehicles``: the growth per vehicle). expected-d in the service at
-   360 candidates: ``expected_plan_ms``. ``same_as_reference``: the service's decision
+   360 candidates: ``expected_plan_ms``; adaptive-d there with 500 steps left (its longest leg,
+   20 blocks of 25 steps): ``adaptive_plan_ms``. ``same_as_reference``: the service's decision
    equals the tests' reference path (tests/planner_reference.py) on that state.
 2. **Fast vs reference scoring** on a 120-step paper-2016 state (true path driven by the
    guarded uncertainty-d planner, bounded-uniform noise, pseudo-linear estimate, a (u_K, s)
@@ -25,7 +26,7 @@ against the reference (rebuild per candidate).
    rules (``plan_us_by_rule``).
 
 Prints a table and, as the last line, one JSON object with those keys. Targets:
-service_plan_us <= 150, floor_ratio <= 4, expected_plan_ms <= 5,
+service_plan_us <= 150, floor_ratio <= 4, expected_plan_ms <= 5, adaptive_plan_ms <= 5,
 plan_us_10_vehicles / plan_us_1_vehicle <= 1.3; speedup >= 100, fast_us <= 500.
 """
 
@@ -188,10 +189,12 @@ def service_decision(steps: int, rounds: int) -> dict:
                 o.target, o.phase = (t, Phase.MOVING) if i < count else (None, Phase.IDLE)
 
         expected = dataclasses.replace(core.config, criterion="expected-d")
+        # adaptive-d with 500 steps left: its longest leg, 20 blocks of 25 steps
+        adaptive = dataclasses.replace(core.config, criterion="adaptive-d", max_steps=vs.steps + 500)
         joint_query = est.joint_covariance
         held = joint_query(1)
         times: dict[str, list[float]] = {k: [] for k in ("service", "floor", "joint", "given_joint", "one", "two",
-                                                          "ten", "expected")}
+                                                          "ten", "expected", "adaptive")}
         for i in range(rounds):
             times["service"].append(_timed(lambda: core.plan(vs)))
             times["floor"].append(_timed(floor))
@@ -211,6 +214,9 @@ def service_decision(steps: int, rounds: int) -> dict:
                 t0 = time.process_time()
                 core.plan(vs, config=expected)
                 times["expected"].append(time.process_time() - t0)
+                t0 = time.process_time()
+                core.plan(vs, config=adaptive)
+                times["adaptive"].append(time.process_time() - t0)
         heading, _label, _score = core.plan(vs)
         grid_best = candidate_headings(360)[floor()]
         ref = plan_heading_reference(PlannerState(know.positions, know.azimuths, know.source, know.current,
@@ -227,7 +233,8 @@ def service_decision(steps: int, rounds: int) -> dict:
             "plan_us_10_vehicles": round(p50["ten"], 1),
             "plan_us_10_vehicles / plan_us_1_vehicle": round(p50["ten"] / p50["one"], 3),
             "plan_us_10_vehicles / plan_us_2_vehicles": round(p50["ten"] / p50["two"], 3),
-            "expected_plan_ms": round(p50["expected"] / 1e3, 2), "same_as_reference": bool(same),
+            "expected_plan_ms": round(p50["expected"] / 1e3, 2),
+            "adaptive_plan_ms": round(p50["adaptive"] / 1e3, 2), "same_as_reference": bool(same),
             "bearings": len(est.bearings), "heading": heading,
             "grid_heading_of_floor": float(grid_best)}
 
@@ -243,7 +250,7 @@ def main() -> int:
     for key in ("service_plan_us", "floor_us", "floor_ratio", "joint_query_us", "service_plan_us_given_joint",
                 "floor_ratio_given_joint", "plan_us_1_vehicle", "plan_us_2_vehicles", "plan_us_10_vehicles",
                 "plan_us_10_vehicles / plan_us_1_vehicle", "plan_us_10_vehicles / plan_us_2_vehicles",
-                "expected_plan_ms", "same_as_reference"):
+                "expected_plan_ms", "adaptive_plan_ms", "same_as_reference"):
         print(f"  {key:42s}{service[key]}")
     scn = load_scenario("paper-2016")
     state = simulate_state(scn, steps=120, seed=0)

@@ -27,9 +27,10 @@ import numpy as np
 from robustloc.sim.strategies import family
 
 _FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens",
-                   "lookahead": "Purples", "expected": "YlOrBr", "paper": "Reds", "baseline": "Greys",
-                   "oracle": "copper"}
-_FAMILY_ORDER = ("identification", "uncertainty", "posterior", "lookahead", "expected", "paper", "baseline", "oracle")
+                   "lookahead": "Purples", "expected": "YlOrBr", "adaptive": "RdPu", "paper": "Reds",
+                   "baseline": "Greys", "oracle": "copper"}
+_FAMILY_ORDER = ("identification", "uncertainty", "posterior", "lookahead", "expected", "adaptive", "paper", "baseline",
+                 "oracle")
 _STYLES = ("-", "--", ":")
 
 

@@ -38,7 +38,7 @@ ALPHA = 0.05
 #: accuracy levels of "steps to reach", as fractions of the initial range
 ACCURACY_LEVELS = (0.05, 0.02)
 #: the uncertainty-aware families (the paper's proposal and its extensions)
-AWARE_FAMILIES = ("uncertainty", "posterior", "lookahead", "expected", "paper")
+AWARE_FAMILIES = ("uncertainty", "posterior", "lookahead", "expected", "adaptive", "paper")
 #: rules checked for the paper's spiral (Fig. 1a) and for its error claim (Fig. 1b)
 SPIRAL_RULES = ("uncertainty-d", "posterior-d", "paper-uncertainty-d")
 ERROR_CLAIM_RULES = ("uncertainty-d", "paper-uncertainty-d")

@@ -38,6 +38,6 @@ def parse_strategies(text: str | None) -> tuple[str, ...]:
 
 
 def family(name: str) -> str:
-    """"identification" / "uncertainty" / "posterior" / "lookahead" / "expected" / "paper" / "baseline"
-    / "oracle"."""
+    """"identification" / "uncertainty" / "posterior" / "lookahead" / "expected" / "adaptive" / "paper"
+    / "baseline" / "oracle"."""
     return "oracle" if is_oracle(name) else parse_rule(name).family

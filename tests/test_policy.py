@@ -118,6 +118,56 @@ def test_the_expected_family_is_never_guarded():
         ServiceConfig(criterion="expected-d", candidates=PLAN_BUDGET // LOOKAHEAD_HORIZON)
 
 
+def test_the_adaptive_family_approaches_then_plans_unguarded():
+    """adaptive-*: never guarded; before it can plan (no usable estimate, no joint) it heads
+    APPROACH_ANGLE from perpendicular toward the source; with the joint it plans the
+    expected leg that planner.adaptive_leg chooses from the steps left (Knowledge.steps_left,
+    None: no known end)."""
+    from robustloc.graphs.planner import PlannerState, adaptive_leg, plan_heading
+    from robustloc.graphs.guard import TrapGuard
+    from robustloc.graphs.policy import APPROACH_ANGLE
+
+    rule = parse_rule("adaptive-o1")
+    assert (rule.name, rule.family, rule.horizon, rule.criterion.key, rule.needs_joint) == \
+        ("adaptive-d", "adaptive", LOOKAHEAD_HORIZON, "posterior-d", True)
+    assert rule.scored_bearings == 5 * LOOKAHEAD_HORIZON
+    for k in (_know(), _know(source=np.array([0.0, -1.0]), joint_cov=np.diag([1e-8, 1e-8, 0.04, 0.04]))):
+        d = next_heading(k, rule)
+        assert d.mode == "fallback-approach" and d.heading == pytest.approx(1.52 - math.pi / 2 + APPROACH_ANGLE)
+    assert APPROACH_ANGLE == pytest.approx(math.pi / 4)
+    joint = np.diag([1e-8, 1e-8, 1e-4, 1e-4])
+    for left in (None, 3, 90):
+        k = _know(joint_cov=joint, steps_left=left)
+        on, off = next_heading(k, parse_rule("adaptive-d", guard=True)), next_heading(k, parse_rule("adaptive-d", guard=False))
+        assert on == off and on.mode == "plan" and on.used == "posterior-d"
+        state = PlannerState(k.positions, k.azimuths, k.source, k.current, k.step, k.motion, k.bearing_std, 0.0, joint)
+        horizon, block, _ = adaptive_leg(state, left, LOOKAHEAD_HORIZON)
+        plan = plan_heading(state, "posterior-d", guard=TrapGuard.off(), horizon=horizon, expectation=True, block=block)
+        assert on.heading == plan.heading and on.score == plan.score
+    with pytest.raises(InputError, match="steps_left"):
+        from robustloc.graphs.estimator import GraphEstimator
+        est = GraphEstimator(EstimatorConfig(bearing_std=PAPER.bearing_std))
+        est.add_vehicle(1, (0.0, 0.0, 0.0))
+        knowledge_from_estimator(est, None, 1, rule, step=0.01, motion=MotionNoise(), bearing_std=0.1, steps_left=0)
+
+
+def test_adaptive_d_beats_identification_d():
+    """paper-2016, graph estimator, guard off, 10 runs of 120 steps paired with
+    identification-d (the same noise in run i), seed 5 (neither the development runs nor
+    the measured ones): no run diverges, the paired Wilcoxon signed-rank test of the log
+    error ratios rejects "no difference" (exact two-sided p < 0.01) and the median ratio
+    is below 0.40, the issue's target."""
+    from robustloc.sim.compare_run import RunSpec, simulate_run
+    from robustloc.sim.stats import paired_ratio, wilcoxon_signed_rank
+
+    err = {name: np.array([simulate_run(RunSpec(PAPER, name, "graph", run, 5, 120, guard=False)).rows[-1][9]
+                           for run in range(10)]) for name in ("adaptive-d", "identification-d")}
+    assert np.all(np.isfinite(err["adaptive-d"])) and np.all(err["adaptive-d"] < 0.5), err
+    ratio = paired_ratio(err["adaptive-d"], err["identification-d"])
+    test = wilcoxon_signed_rank(np.log(ratio))
+    assert test["method"] == "exact" and test["p"] < 0.01 and np.median(ratio) < 0.40, (test, ratio)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(("rule", "standoff_steps"), [("expected-d", 0.0), ("expected-a", 10.0)])
 def test_the_expected_rules_need_no_guard(rule, standoff_steps):
@@ -215,14 +265,15 @@ def _wire(mav, msg):
     return mav.decode(bytearray(msg.pack(mav)))
 
 
-def _comparison_heading(events, config: ServiceConfig, vehicle: int, rule: str, pending):
+def _comparison_heading(events, config: ServiceConfig, vehicle: int, rule: str, pending, steps_left=None):
     """The heading the comparison's runner records for this knowledge: its estimator on
-    the same data (the journal), knowledge_from_estimator and next_heading."""
+    the same data (the journal), knowledge_from_estimator and next_heading, with the
+    vehicle's ``steps_left`` in the mission (the comparison's run: its steps to go)."""
     est, snaps = replay_events(events, config)
     sc = config.mission()
     know = knowledge_from_estimator(est, snaps[-1] if snaps else None, vehicle, rule, step=sc.step,
                                     motion=sc.motion_noise, bearing_std=sc.bearing_std, model_sigma=sc.model_sigma,
-                                    pending=pending)
+                                    pending=pending, steps_left=steps_left)
     rule = parse_rule(rule, guard=config.guard, candidates=config.candidates, refine=config.refine)
     decision = next_heading(know, rule)
     # the estimator's arrays skip the planner state's O(K) checks; checked, the same decision
@@ -245,7 +296,7 @@ def test_service_sends_the_heading_the_comparison_records(tmp_path, mission):
     n_veh = 1 + mission % 3
     vehicles = tuple(range(1, n_veh + 1))
     config = ServiceConfig(vehicles=vehicles, journal=str(tmp_path / "j.db"), criterion=rule, candidates=72,
-                           max_steps=0, lag=10, guard=bool(mission % 4 != 3))
+                           max_steps=0 if mission % 2 == 0 else 300, lag=10, guard=bool(mission % 4 != 3))
     src = rng.uniform(-1.5, 1.5, 2)
     now = [100.0]
     out = Outputs()
@@ -283,7 +334,9 @@ def test_service_sends_the_heading_the_comparison_records(tmp_path, mission):
                 current = core.vehicles[vehicle].telemetry[-1][1:]
                 pending = [moving[o] for o in vehicles if o != vehicle and o in moving]
                 sent = math.atan2(y - current[1], x - current[0])
-                expected = _comparison_heading(events, config, vehicle, rule, pending)
+                done = core.vehicles[vehicle].steps
+                expected = _comparison_heading(events, config, vehicle, rule, pending,
+                                               config.max_steps - done if config.max_steps else None)
                 assert abs(math.remainder(sent - expected.heading, 2 * math.pi)) < 1e-9, (rule, vehicle, checked)
                 MODES.add(expected.mode)
                 moving[vehicle] = (x, y)
@@ -303,7 +356,8 @@ def test_the_states_covered_every_step_of_the_rule():
     """Runs after the missions above (file order): their states reached every mode."""
     if len(MODES) == 0:
         pytest.skip("run with the missions above")
-    assert {"plan", "warmup", "fallback-perpendicular", "fallback-identification", "baseline"} <= MODES
+    assert {"plan", "warmup", "fallback-perpendicular", "fallback-identification", "fallback-approach",
+            "baseline"} <= MODES
 
 
 # --- a lockstep SITL mission through the service against the comparison's run -----------
