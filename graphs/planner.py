@@ -22,7 +22,9 @@ Look-ahead (horizon H > 1, the posterior criteria of a straight leg of H bearing
 :func:`lookahead_scores` at the point estimate with the poses taken as known;
 :func:`expected_scores` carries the leg's odometry noise and the robot-source correlation
 in the 4x4 joint and averages the criterion over sigma-point hypotheses of where the source
-is (:func:`expectation_hypotheses`).
+is (:func:`expectation_hypotheses`); with ``block`` > 1 each scored bearing stands for a
+block of steps and bearings, so the adaptive family's long leg (:func:`adaptive_leg`, its
+length from :func:`relative_range_std` and the steps left) costs what a short one does.
 
 Reference path (``tests/planner_reference.py``): rebuild J_x / U / the information matrix
 per candidate and use SVD / pinv / inverses. Tests prove the two agree.

@@ -15,8 +15,11 @@ Rule names (:func:`parse_rule`), accepted alike by ``compare --strategies``,
   :data:`LOOKAHEAD_HORIZON` bearings along a straight leg) or ``expected`` (the same leg
   with its odometry noise and the robot-source correlation carried, the criterion expected
   over sigma points of the robot-source relative position; never guarded:
-  graphs.planner.expected_scores), and name ``d``, ``cond``, ``e`` or ``a``
-  (graphs.criteria). A rule name fixes the horizon.
+  graphs.planner.expected_scores) or ``adaptive`` (the expected leg, grown to the steps
+  left in the mission as the range is resolved and scored in blocks,
+  graphs.planner.adaptive_leg; before it can plan it approaches at APPROACH_ANGLE; never
+  guarded), and name ``d``, ``cond``, ``e`` or ``a`` (graphs.criteria). A rule name fixes
+  the horizon (the adaptive family's from the estimate and ``Knowledge.steps_left``).
 - ``paper-uncertainty-d``: the paper's rule as published (§3.2, eq. 15): O1 of U with
   ``n_k = [sin m_k, -cos m_k, -rho_k, 1]``, i.e. unit, unscaled errors on each position
   component, bearing and residual, greedy and never guarded (:data:`PAPER_UNSCALED`).
