@@ -76,3 +76,15 @@ def test_no_rule_beats_the_oracle_by_more_than_noise(tmp_path):
     md = (tmp_path / "summary.md").read_text()
     assert "Gap to the oracle (oracle-d)" in md and "than oracle-d: **holds**" in md
     assert "than oracle-final-d: **holds**" in md
+
+
+def test_the_mission_horizon_oracle_bounds_the_adaptive_rule(tmp_path):
+    """adaptive-d plans to the mission's end: paired over 8 seeded runs of 50 steps, its
+    final info bound is significantly below oracle-d's (20-bearing legs bound only the
+    20-bearing rules) and not significantly below oracle-final-d's (the oracle of its own
+    horizon: CI upper end >= 1, verdict not "lower")."""
+    res = compare("paper-2016", runs=8, steps=50, strategies="identification-d,adaptive-d,oracle-d,oracle-final-d",
+                  guard=False, candidates=72, out=tmp_path, figures=False, seed=3)
+    gaps = {oracle: gap["info_bound"]["adaptive-d"]["50"] for oracle, gap in res.summary["oracles"].items()}
+    assert gaps["oracle-d"]["verdict"] == "lower", gaps
+    assert gaps["oracle-final-d"]["verdict"] != "lower" and gaps["oracle-final-d"]["median_ratio_ci"][1] >= 1.0, gaps
