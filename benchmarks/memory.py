@@ -12,7 +12,7 @@ allocations at ``--from`` and at the end and prints the 12 sites that grew most 
 use it with fewer steps).
 
 Prints a table and, last, one JSON line ``{"rss_growth_mb_10k_to_100k", "service_rss_growth_mb",
-"writer_rss_growth_mb", "bytes_per_step", "journal_growth_mb", ...}``; the growth is from
+"writer_rss_growth_mb", "bytes_per_step", "journal_growth_mb", "last_trim_ms", ...}``; the growth is from
 step ``--from`` to the last step (10 000 -> 100 000 by default; the key keeps its name
 for shorter runs, with ``from_step`` / ``to_step`` beside it).
 """
@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import math
 import os
 import platform
 import sys
@@ -72,6 +73,7 @@ def main() -> None:
                     print(f"step {k:>7}: {r['wall_s']:7.1f} s  service {r['service']:7.1f} MB  writer "
                           f"{r['writer']:6.1f} MB  journal {r['journal']:7.1f} MB", flush=True)
             bearings = len(rover.core.est.bearings)
+            trim_ms = rover.core.timings.get("trim_ms", math.nan)
             targets = rover.core.counters.get("command.target", 0)
             if snap0 is not None:
                 top = tracemalloc.take_snapshot().compare_to(snap0, "traceback")[:12]
@@ -97,6 +99,7 @@ def main() -> None:
                       "journal_growth_mb": round(b["journal"] - a["journal"], 2),
                       "from_step": a["step"], "to_step": b["step"], "bearings": bearings,
                       "wall_s": round(b["wall_s"], 1), "load_avg": [round(x, 2) for x in os.getloadavg()],
+                      "last_trim_ms": round(trim_ms, 2),
                       "rss_mb_by_step": {r["step"]: round(r["service"] + r["writer"], 2) for r in rows}}))
 
 

@@ -52,42 +52,141 @@ SEGMENT_COUPLING = 0.05
 GROWTH = 0.25
 
 
-class Rows:
-    """A growable (n, width) float array: ``append`` amortised O(1), views by index."""
+#: rows a :class:`Rows` with a store keeps in memory: between HOT_ROWS and 2 HOT_ROWS of
+#: the newest (every read and write of a step is among the last few updates' rows); older
+#: ones go to the store, HOT_ROWS at a time
+HOT_ROWS = 4096
 
-    def __init__(self, first: np.ndarray) -> None:
+
+class Rows:
+    """A growable (n, width) float array: ``append`` amortised O(1), rows by index.
+
+    With ``store`` (a callable, called at the first spill, returning an object with
+    ``write(offset, data)`` and ``read(offset, size) -> bytes`` at byte offsets: the
+    service's is a file, :class:`robustloc.service.history.SpillFile`), the rows older
+    than the newest HOT_ROWS to 2 HOT_ROWS leave memory for the store, so a mission's
+    history costs bounded memory: indexing the hot tail is a view as without a
+    store; a cold row, a slice or :attr:`array` reaching into the store is read back (a
+    copy). Without a store every row stays in memory and :attr:`array` is a view."""
+
+    def __init__(self, first: np.ndarray, store=None) -> None:
         first = np.asarray(first, dtype=float)
         self._a = np.empty((16,) + first.shape)
         self._a[0] = first
         self._n = 1
+        self._cold = 0                   # rows in the store: rows [0, _cold); _a holds [_cold, _n)
+        self._make_store = store
+        self._store = None
 
     @classmethod
-    def empty(cls, width: int) -> "Rows":
+    def empty(cls, width: int, store=None) -> "Rows":
         """No rows yet, of ``width`` columns."""
-        rows = cls(np.zeros(width))
+        rows = cls(np.zeros(width), store)
         rows._n = 0
         return rows
 
     def append(self, row) -> None:
-        if self._n == len(self._a):
-            grown = np.empty((len(self._a) + max(16, int(GROWTH * len(self._a))),) + self._a.shape[1:])
-            grown[:self._n] = self._a
-            self._a = grown
-        self._a[self._n] = row
+        hot = self._n - self._cold
+        if hot == len(self._a):
+            if self._make_store is not None and hot >= 2 * HOT_ROWS:
+                self._spill()
+            else:
+                size = len(self._a) + max(16, int(GROWTH * len(self._a)))
+                if self._make_store is not None:
+                    size = min(size, 2 * HOT_ROWS)
+                grown = np.empty((size,) + self._a.shape[1:])
+                grown[:hot] = self._a[:hot]
+                self._a = grown
+        self._a[self._n - self._cold] = row
         self._n += 1
+
+    def _spill(self) -> None:
+        """The oldest HOT_ROWS rows in memory to the store."""
+        if self._store is None:
+            self._store = self._make_store()
+        self._store.write(self._cold * self._row_bytes, self._a[:HOT_ROWS].tobytes())
+        self._a[:len(self._a) - HOT_ROWS] = self._a[HOT_ROWS:]
+        self._cold += HOT_ROWS
+
+    @property
+    def _row_bytes(self) -> int:
+        return self._a[0].nbytes
+
+    def _span(self, lo: int, hi: int) -> np.ndarray:
+        """Rows [lo, hi) (0 <= lo <= hi <= n): a view when all are in memory, else a copy."""
+        c = self._cold
+        if lo >= c:
+            return self._a[lo - c:hi - c]
+        out = np.empty((hi - lo,) + self._a.shape[1:])
+        mid = min(hi, c)
+        rb = self._row_bytes
+        out[:mid - lo] = np.frombuffer(self._store.read(lo * rb, (mid - lo) * rb), dtype=float).reshape(
+            (mid - lo,) + self._a.shape[1:])
+        if hi > c:
+            out[mid - lo:] = self._a[:hi - c]
+        return out
+
+    def _index(self, k):
+        """``k`` (an int, a slice or an index array over rows) as (lo, hi) of a span and the
+        rows to take within it (None: all)."""
+        n = self._n
+        if isinstance(k, slice):
+            lo, hi, step = k.indices(n)
+            if step == 1:
+                return lo, max(lo, hi), None
+            idx = np.arange(lo, hi, step)
+        else:
+            idx = np.asarray(k)
+            if idx.dtype == bool:
+                idx = np.flatnonzero(idx)
+            idx = np.where(idx < 0, idx + n, idx).astype(np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise IndexError(f"row index out of range for {n} rows")
+        if not idx.size:
+            return 0, 0, idx
+        return int(idx.min()), int(idx.max()) + 1, idx
 
     def __len__(self) -> int:
         return self._n
 
     def __getitem__(self, k):
-        return self.array[k]
+        if isinstance(k, tuple):
+            rows = self[k[0]]
+            return rows[k[1:]] if np.ndim(k[0]) == 0 and not isinstance(k[0], slice) else rows[(slice(None),) + k[1:]]
+        if isinstance(k, (int, np.integer)):
+            i = int(k) + self._n if k < 0 else int(k)
+            if not 0 <= i < self._n:
+                raise IndexError(f"row {k} out of range for {self._n} rows")
+            return self._a[i - self._cold] if i >= self._cold else self._span(i, i + 1)[0]
+        lo, hi, idx = self._index(k)
+        if idx is None:
+            return self._span(lo, hi)
+        if lo >= self._cold:
+            return self._a[idx - self._cold]
+        if len(idx) <= 256:        # a few cold rows (keyframes): one read each
+            out = np.empty((len(idx),) + self._a.shape[1:])
+            for j, i in enumerate(idx):
+                out[j] = self[int(i)]
+            return out
+        return self._span(lo, hi)[idx - lo]
 
     def __setitem__(self, k, value) -> None:
-        self.array[k] = value
+        if self._cold == 0:
+            self._a[:self._n][k] = value
+            return
+        idx = np.arange(self._n)[k]
+        rows = np.array(self[idx], dtype=float)
+        rows[...] = value
+        for i, row in zip(np.atleast_1d(idx), rows.reshape((-1,) + self._a.shape[1:])):
+            if i >= self._cold:
+                self._a[i - self._cold] = row
+            else:
+                self._store.write(int(i) * self._row_bytes, row.tobytes())
 
     @property
     def array(self) -> np.ndarray:
-        return self._a[:self._n]
+        """Every row: a view without a store or before the first spill, else a copy."""
+        return self._span(0, self._n)
 
 
 def floored_step_covariance(motion, d) -> np.ndarray:
@@ -112,8 +211,8 @@ def keyframes(walk: "RandomWalk", anchor: int, source, rows: np.ndarray | None) 
     between ``KEYFRAMES`` and ``MAX_KEYFRAMES`` interior cuts."""
     if anchor < 2:
         return np.zeros(0, dtype=int)
-    dr = walk.dr.array[:anchor + 1]
-    dcum = np.diff(walk.cum.array[:anchor + 1], axis=0)            # Q of each step (rows of 4)
+    dr = walk.dr[:anchor + 1]
+    dcum = np.diff(walk.cum[:anchor + 1], axis=0)            # Q of each step (rows of 4)
     d = np.asarray(source, dtype=float) - dr[1:]
     rho2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
     gq = (dcum[:, 0] * d[:, 1] ** 2 - 2.0 * dcum[:, 1] * d[:, 0] * d[:, 1] + dcum[:, 3] * d[:, 0] ** 2) / rho2**2
@@ -142,9 +241,9 @@ class RandomWalk:
     """Dead reckoning ``DR_k`` and random-walk covariance ``S_k`` of one vehicle's
     positions (world frame), one row per pose, appended per odometry step (O(1))."""
 
-    def __init__(self, start_xy, start_position_std: float) -> None:
-        self.dr = Rows(np.asarray(start_xy, dtype=float))
-        self.cum = Rows((np.eye(2) * start_position_std**2).reshape(4))
+    def __init__(self, start_xy, start_position_std: float, store=None) -> None:
+        self.dr = Rows(np.asarray(start_xy, dtype=float), store)
+        self.cum = Rows((np.eye(2) * start_position_std**2).reshape(4), store)
 
     def add_step(self, d, q) -> None:
         self.dr.append(self.dr[-1] + np.asarray(d, dtype=float))
@@ -178,7 +277,6 @@ class _Frame:
         self.anchor, self.loss, self.k = anchor, loss, k
         self.src = np.asarray(source, dtype=float).copy()
         self.ua = np.asarray(anchor_pose, dtype=float).copy()
-        cum = walk.cum.array
         self.s_a = walk.covariance(anchor)
         self.s_a_inv = np.linalg.inv(self.s_a)
         self.shift = self.ua[:2] - walk.dr[anchor]
@@ -187,7 +285,7 @@ class _Frame:
         self.inner = inner[np.r_[True, np.diff(inner) > 0] & (inner > 0) & (inner < anchor)]
         self.kf = np.r_[0, self.inner, anchor]
         self.nk = len(self.inner)
-        self.cum_kf = cum[self.kf].copy()          # S at the keyframes (rows of 4)
+        self.cum_kf = walk.cum[self.kf]              # S at the keyframes (rows of 4; a copy)
         self.ncol = 4 + 2 * self.nk
         self.h = np.zeros((self.ncol, self.ncol))
         self.b = np.zeros(self.ncol)
@@ -349,7 +447,7 @@ class _Frame:
         keyframe deviations from this frame's linearisation point), interpolated."""
         poses = np.asarray(poses, dtype=np.int64)
         delta_a = np.asarray(anchor_pose, dtype=float)[:2] - walk.dr[self.anchor]
-        cum = walk.cum.array[poses]
+        cum = walk.cum[poses]
         out = (cum.reshape(-1, 2, 2) @ (self.s_a_inv @ delta_a))
         nk = self.nk
         if not nk:
@@ -520,8 +618,8 @@ class BearingArchive:
     therefore costs O(1) an update, and a full O(K) rebuild happens once a step (when the
     anchor moves) or when the estimate moves."""
 
-    def __init__(self) -> None:
-        self.rows = Rows.empty(9)
+    def __init__(self, store=None) -> None:
+        self.rows = Rows.empty(9, store)
         #: the frame of the last full build (None before the first build)
         self.frame: _Frame | None = None
         #: the information carried since, along the walk (:class:`_Chain`)
@@ -569,7 +667,7 @@ class BearingArchive:
         ``u_A - DR_A`` and the variance ``S_k - S_A``."""
         ch = self.chain
         pose = np.asarray(anchor_pose, dtype=float)
-        new = self.rows.array[ch.n:] if ch is not None else None
+        new = self.rows[ch.n:] if ch is not None else None
         full = (force or ch is None or not ch.holds(source, source_cov, loss, k) or anchor < ch.anchor
                 or (len(new) and not ch.anchor <= float(new[:, 0].min()) <= float(new[:, 0].max()) <= anchor)
                 or len(self) - ch.built_at > REBUILD_GROWTH * max(ch.built_at, 16))
@@ -579,10 +677,11 @@ class BearingArchive:
             if not full and not len(new) and abs(wrap_angle(float(pose[2]) - ch.heading)) <= RELINEARIZE_HEADING:
                 return None      # the factor in the graph still holds
         if full:
-            fr = self.frame = _Frame(walk, anchor, pose, source, loss, k, self.rows.array,
-                                     self._deviations(walk, source, poses))
-            fr.fold(self.rows.array)
+            rows = self.rows.array
+            fr = self.frame = _Frame(walk, anchor, pose, source, loss, k, rows, self._deviations(walk, source, poses))
+            fr.fold(rows)
             ch = self.chain = _Chain.from_frame(fr)
+            fr.w = fr.t = np.zeros(0)     # per pose index: only the chain's start needed them
             return ch.factor(source_key, anchor_key, float(pose[2]))
         # along the chain: rows pose by pose, each folded when the anchor reaches its pose
         new = new[np.argsort(new[:, 0], kind="stable")]

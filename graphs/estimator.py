@@ -197,8 +197,8 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
 
     name = "graph"
 
-    def __init__(self, config: EstimatorConfig | None = None) -> None:
-        super().__init__(config)
+    def __init__(self, config: EstimatorConfig | None = None, store=None) -> None:
+        super().__init__(config, store)
         self._smoother = self._new_smoother()
         self._tick = 0.0
         self._pending: list[tuple[object, tuple]] = []   # (factor, tag) not yet committed
@@ -239,6 +239,11 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(self.config.relinearize_threshold)
         p.relinearizeSkip = 1
+        # new factors take the slots of removed ones (the window's archived bearings, the
+        # archive factor replaced each step): otherwise iSAM2 keeps an empty slot for every
+        # factor ever removed, memory that grows with the mission (GTSAM's own default for
+        # the fixed-lag smoother; the indices come back in getNewFactorsIndices either way)
+        p.findUnusedFactorSlots = True
         if self.config.optimizer == "dogleg":
             p.setOptimizationParams(gtsam.ISAM2DoglegParams())
         return gtsam.IncrementalFixedLagSmoother(float(self.config.lag), p)
@@ -248,8 +253,8 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         start = self.tracks[vehicle].poses[0]
         key = pose_key(vehicle, 0)
         c = self.config
-        self._walks[vehicle] = RandomWalk(start[:2], c.start_position_std)
-        self._archives[vehicle] = BearingArchive()
+        self._walks[vehicle] = RandomWalk(start[:2], c.start_position_std, self.store)
+        self._archives[vehicle] = BearingArchive(self.store)
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.start_position_std, c.start_position_std,
                                                             c.start_heading_std]))
         self._pending.append((gtsam.PriorFactorPose2(key, gtsam.Pose2(*start), noise), ("prior",)))
@@ -630,10 +635,11 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         return self._source.copy()
 
 
-def make_estimator(kind: str, config: EstimatorConfig | None = None):
-    """``"graph"`` -> :class:`GraphEstimator`, ``"implicit"`` -> :class:`PseudoLinearEstimator`."""
+def make_estimator(kind: str, config: EstimatorConfig | None = None, store=None):
+    """``"graph"`` -> :class:`GraphEstimator`, ``"implicit"`` -> :class:`PseudoLinearEstimator`;
+    ``store``: where their records' older rows go (:class:`EstimatorBase`)."""
     if kind == "graph":
-        return GraphEstimator(config)
+        return GraphEstimator(config, store)
     if kind == "implicit":
-        return PseudoLinearEstimator(config)
+        return PseudoLinearEstimator(config, store)
     raise InputError(f"unknown estimator {kind!r}: use 'graph' or 'implicit'")

@@ -224,9 +224,10 @@ class GraphEstimatorRecovery:
         cov[:2, :2] = np.eye(2) * c.start_position_std**2
         pose = start.copy()
         if index > 0:
-            d = np.array([st[0] for st in tr.steps[:index]], dtype=float)
+            rows = tr.steps.rows[:index]
+            d = np.ascontiguousarray(rows[:, :2])
             pose[:2] = start[:2] + d.sum(axis=0)
-            pose[2] = tr.steps[index - 1][1]
+            pose[2] = float(rows[-1, 2])
             q = c.motion.step_covariance(np.arctan2(d[:, 1], d[:, 0]), np.hypot(d[:, 0], d[:, 1]))
             cov[:2, :2] += q.sum(axis=0)
             cov[2, 2] = c.odometry_heading_std**2
@@ -324,7 +325,7 @@ class GraphEstimatorRecovery:
         self._window, self._pose_tick = {}, {}
         self._merged, self._merge_pending = {}, []
         self._gate_covs = {}
-        self._archives = {v: BearingArchive() for v in self.tracks}
+        self._archives = {v: BearingArchive(self.store) for v in self.tracks}
         self._chunks = {}
         self._pending_on = {}
         self._entered = False

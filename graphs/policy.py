@@ -325,21 +325,6 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     return Decision(float(res.heading), float(res.score), res.criterion.key, mode)
 
 
-def _own_bearings(vehicles: np.ndarray, vehicle: int, window: int = 64) -> tuple[int | None, int | None]:
-    """Indices of ``vehicle``'s first and latest bearing in the log's vehicle column, or
-    (None, None): looked for in the first and the last ``window`` rows before the whole
-    column (so O(1) while the vehicles take turns)."""
-    head = (vehicles[:window] == vehicle).nonzero()[0]
-    if head.size == 0:
-        mine = (vehicles == vehicle).nonzero()[0]
-        return (None, None) if mine.size == 0 else (int(mine[0]), int(mine[-1]))
-    start = max(vehicles.shape[0] - window, 0)
-    tail = (vehicles[start:] == vehicle).nonzero()[0]
-    if tail.size:
-        return int(head[0]), start + int(tail[-1])
-    return int(head[0]), int((vehicles == vehicle).nonzero()[0][-1])
-
-
 def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, step: float, motion: MotionNoise,
                              bearing_std: float, model_sigma: float = 0.0, pending=(),
                              reference_range: float | None = None) -> Knowledge:
@@ -351,7 +336,7 @@ def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, s
     rule = parse_rule(rule)
     positions, azimuths = est.bearing_arrays()
     pose = est.pose(vehicle)
-    first, last = _own_bearings(est.bearings.array[:, 0], vehicle)
+    first, last = est.bearings.own(vehicle)
     own_pos = own_az = first_az = None
     if last is not None:
         own_pos, own_az = positions[last].copy(), float(azimuths[last])

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from robustloc.errors import InputError, ObservabilityError
-from robustloc.graphs.archive import GROWTH, Rows
+from robustloc.graphs.archive import Rows
 from robustloc.graphs.criteria import angular_spread, pseudo_linear_estimate, uncertainty_covariance
 from robustloc.graphs.factors import ROBUST_LOSSES
 from robustloc.graphs.models import MotionNoise, check_angle, check_point, wrap_angle
@@ -141,17 +141,24 @@ def _no_baseline(n: int) -> str:
 
 
 class _RowLog:
-    """Records as rows of one growable float array (:class:`Rows`), ``WIDTH`` columns;
-    indexing, slicing and iteration give the records :meth:`_item` builds on demand."""
+    """Records as rows of one growable float array (:class:`Rows`, its older rows in
+    ``store`` when given), ``WIDTH`` columns; indexing, slicing and iteration give the
+    records :meth:`_item` builds on demand."""
 
     WIDTH = 0
 
-    def __init__(self) -> None:
-        self._rows = Rows.empty(self.WIDTH)
+    def __init__(self, store=None) -> None:
+        self._rows = Rows.empty(self.WIDTH, store)
 
     @property
     def array(self) -> np.ndarray:
+        """Every row (read back from the store when some left memory: O(n))."""
         return self._rows.array
+
+    @property
+    def rows(self) -> Rows:
+        """The rows themselves: indexing the recent ones is O(1)."""
+        return self._rows
 
     def __len__(self) -> int:
         return len(self._rows)
@@ -162,8 +169,8 @@ class _RowLog:
 
     def __getitem__(self, k):
         if isinstance(k, slice):
-            return [self._item(r) for r in self.array[k]]
-        return self._item(self.array[k])
+            return [self._item(r) for r in self._rows[k]]
+        return self._item(self._rows[k])
 
     def __iter__(self):
         return (self._item(r) for r in self.array)
@@ -178,8 +185,19 @@ class BearingLog(_RowLog):
     #: rows: vehicle, pose index, azimuth (rad), 1.0 if body frame, sigma (rad)
     WIDTH = 5
 
+    def __init__(self, store=None) -> None:
+        super().__init__(store)
+        self._own: dict[int, list[int]] = {}    # vehicle -> [first, latest] bearing index
+
     def append(self, rec: BearingRecord) -> None:
+        own = self._own.setdefault(rec.vehicle, [len(self), len(self)])
+        own[1] = len(self)
         self._rows.append((rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if rec.frame == "body" else 0.0, rec.sigma))
+
+    def own(self, vehicle: int) -> tuple[int | None, int | None]:
+        """Indices of ``vehicle``'s first and latest bearing, or (None, None); O(1)."""
+        got = self._own.get(vehicle)
+        return (None, None) if got is None else (got[0], got[1])
 
     @staticmethod
     def _item(row) -> BearingRecord:
@@ -203,10 +221,10 @@ class StepLog(_RowLog):
 
 
 class VehicleTrack:
-    def __init__(self, start: np.ndarray) -> None:
+    def __init__(self, start: np.ndarray, store=None) -> None:
         self.start = np.array(start, dtype=float)   # the pose given to add_vehicle
-        self.poses = Rows(start)       # latest estimate of each pose (x, y, theta)
-        self.steps = StepLog()         # (displacement, heading) per step
+        self.poses = Rows(start, store)   # latest estimate of each pose (x, y, theta)
+        self.steps = StepLog(store)       # (displacement, heading) per step
 
     @property
     def last(self) -> int:
@@ -214,19 +232,23 @@ class VehicleTrack:
 
 
 class EstimatorBase:
-    """Records shared by both estimators: vehicles, odometry, bearings; input checks."""
+    """Records shared by both estimators: vehicles, odometry, bearings; input checks.
 
-    def __init__(self, config: EstimatorConfig | None = None) -> None:
+    ``store``: where the records' older rows go (a :class:`Rows` store factory; the
+    service's is :func:`robustloc.service.history.spill_beside`), so that a long mission's
+    history leaves memory; None keeps every row in memory. Either way the estimates are
+    the same: the rows read back are the rows written."""
+
+    def __init__(self, config: EstimatorConfig | None = None, store=None) -> None:
         self.config = config or EstimatorConfig()
+        self.store = store
         self.tracks: dict[int, VehicleTrack] = {}
-        self.bearings = BearingLog()
+        self.bearings = BearingLog(store)
         self.step = 0
         # number of bearings at each of the last lag + 1 updates (all bearing_arrays needs;
         # the journal holds every update)
         self._update_marks: collections.deque = collections.deque(maxlen=self.config.lag + 1)
-        self._ba_pos: np.ndarray | None = None  # bearing_arrays cache
-        self._ba_m: np.ndarray | None = None
-        self._ba_n = 0
+        self._ba = Rows.empty(3, store)         # bearing_arrays cache: rows (x, y, world azimuth)
 
     # -- input ---------------------------------------------------------------------------
     def add_vehicle(self, vehicle: int, start_pose) -> None:
@@ -240,7 +262,7 @@ class EstimatorBase:
             p = np.r_[p, 0.0]
         xy = check_point(p[:2], "start position")
         th = check_angle(p[2], "start heading")
-        self.tracks[vehicle] = VehicleTrack(np.r_[xy, th])
+        self.tracks[vehicle] = VehicleTrack(np.r_[xy, th], self.store)
         self._on_vehicle(vehicle)
 
     def _track(self, vehicle: int) -> VehicleTrack:
@@ -285,7 +307,7 @@ class EstimatorBase:
         if not isinstance(k, int) or not 0 <= k <= tr.last:
             raise InputError(f"pose index {pose_index!r} out of range for vehicle {vehicle} (0..{tr.last})")
         rec = BearingRecord(vehicle, k, a, frame, s)
-        recent = self.bearings.array[-64:]
+        recent = self.bearings.rows[-64:]
         body = 1.0 if frame == "body" else 0.0
         if np.any((recent[:, 0] == vehicle) & (recent[:, 1] == k) & (recent[:, 2] == a) & (recent[:, 3] == body)):
             raise InputError(f"duplicate bearing {a:.6f} rad at pose {k} of vehicle {vehicle}")
@@ -312,21 +334,22 @@ class EstimatorBase:
         lag = self.config.lag
         marks = self._update_marks
         fresh_from = marks[-lag - 1] if len(marks) > lag else 0
-        start = min(fresh_from, self._ba_n)
-        if self._ba_pos is None or len(self._ba_pos) < n:
-            cap = max(64, n + int(GROWTH * n))
-            pos, m = np.empty((cap, 2)), np.empty(cap)
-            if self._ba_pos is not None:
-                pos[:self._ba_n], m[:self._ba_n] = self._ba_pos[:self._ba_n], self._ba_m[:self._ba_n]
-            self._ba_pos, self._ba_m = pos, m
-        rows = self.bearings.array[start:n]
+        cache = self._ba
+        start = min(fresh_from, len(cache))
+        rows = self.bearings.rows[start:n]
         az, body = rows[:, 2], rows[:, 3] > 0
         poses = self._poses_at(start, n)
         w = np.where(body, az + poses[:, 2], az)
-        self._ba_pos[start:n] = poses[:, :2]
-        self._ba_m[start:n] = np.pi - np.mod(np.pi - w, 2.0 * np.pi)
-        self._ba_n = n
-        return self._ba_pos[:n].copy(), self._ba_m[:n].copy()
+        fresh = np.empty((n - start, 3))
+        fresh[:, :2] = poses[:, :2]
+        fresh[:, 2] = np.pi - np.mod(np.pi - w, 2.0 * np.pi)
+        have = len(cache) - start
+        if have:
+            cache[start:start + have] = fresh[:have]
+        for row in fresh[have:]:
+            cache.append(row)
+        every = cache.array
+        return every[:, :2].copy(), every[:, 2].copy()
 
     def pose(self, vehicle: int) -> np.ndarray:
         """Latest pose estimate (x, y, theta) of ``vehicle``."""
@@ -360,13 +383,13 @@ class EstimatorBase:
 
     def _poses_at(self, start: int, stop: int) -> np.ndarray:
         """Latest pose estimates (stop - start, 3) of bearings start..stop-1 (vectorised)."""
-        rows = self.bearings.array[start:stop]
+        rows = self.bearings.rows[start:stop]
         veh, idx = rows[:, 0].astype(int), rows[:, 1].astype(int)
         out = np.empty((len(rows), 3))
         for v, tr in self.tracks.items():
             mask = veh == v
             if mask.any():
-                out[mask] = tr.poses.array[idx[mask]]
+                out[mask] = tr.poses[idx[mask]]
         return out
 
     def _from_position(self, start: int, where: np.ndarray) -> bool:

@@ -33,6 +33,8 @@ from robustloc.graphs.estimator import EstimateSnapshot, make_estimator
 from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
 from robustloc.service.api import ServiceApi
 from robustloc.service.config import ServiceConfig
+from robustloc.service.heap import TRIM_EVERY, trim_heap
+from robustloc.service.history import spill_beside
 from robustloc.service.intake import BearingIntake
 from robustloc.service.journal import Journal
 from robustloc.service.recovery import Recovery, apply_event, estimator_config
@@ -73,7 +75,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.out = outputs
         self.clock = clock
         self.mission_model = config.mission()
-        self.est = make_estimator(config.estimator, estimator_config(config))
+        #: where the estimator's and the intake's older rows go: an unlinked file beside the journal
+        self.history = spill_beside(journal.path)
+        self.est = make_estimator(config.estimator, estimator_config(config), self.history)
         self._rule_rng = np.random.default_rng()   # the random baseline's draws only
         self.vehicles = {v: VehicleState(v) for v in config.vehicles}
         self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
@@ -169,6 +173,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         for _vs, plan in decisions:
             self.out.publish("plan", plan.to_bytes())
         self.publish_estimate()
+        if self.counters["updates"] % TRIM_EVERY == 0:   # after the outputs: off the loop's latency
+            t1 = time.perf_counter()
+            trim_heap()
+            self.timings["trim_ms"] = 1e3 * (time.perf_counter() - t1)
 
     def _compute(self, batch: list[tuple[str, int | None, dict]], now: float):
         """The step's computation (no output): apply ``batch``, update, complete steps,

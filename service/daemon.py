@@ -21,7 +21,6 @@ finishes the current update, flushes the journal and closes the session.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
 import math
@@ -44,6 +43,7 @@ from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config
 from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
+from robustloc.service.heap import pin_mmap_threshold
 from robustloc.service.journal import (
     Journal,
     JournalError,
@@ -61,24 +61,8 @@ MAX_QUEUE = 4096         # inputs waiting for the worker: 0.25 s of a full-rate 
 ENQUEUE_BLOCK = 2.0      # s a callback may wait for room before a sample is dropped
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
-MMAP_THRESHOLD = 1 << 20  # bytes: allocations this large always get their own mapping (glibc)
-M_MMAP_THRESHOLD = -3     # mallopt() parameter number (malloc.h)
 #: what the service publishes; each key also answers a get with its latest sample(s)
 PUBLISHED = ("estimate", "plan", "diagnostics")
-
-
-def pin_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
-    """Fix glibc's mmap threshold so every allocation of ``threshold`` bytes or more (the
-    O(K) numpy temporaries of a large graph) gets its own mapping and goes back to the OS
-    when freed. By default glibc raises the threshold after the first such free, later
-    ones then come from the heap and stay there (``tests/test_service.py`` shows the
-    difference; ``python benchmarks/ingest.py`` measures the service's RSS). Process-wide
-    and not undone; True if it took (glibc only)."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.mallopt(M_MMAP_THRESHOLD, int(threshold)))
-    except (OSError, AttributeError):
-        return False
 
 
 def zenoh_settings(config: ServiceConfig) -> ZenohSettings:

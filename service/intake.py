@@ -200,4 +200,4 @@ class BearingIntake:
         self.journal.append("vehicle", ev, vehicle=vs.vehicle)
         apply_event(self.est, ("vehicle", ev))
         vs.registered = True
-        vs.start_poses(t, (x, y))
+        vs.start_poses(t, (x, y), self.history)

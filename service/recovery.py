@@ -143,7 +143,7 @@ class Recovery:
                 continue
             if ev.kind == "vehicle":
                 vs.registered = True
-                vs.start_poses(p["time"], p["start"][:2])
+                vs.start_poses(p["time"], p["start"][:2], self.history)
             elif ev.kind == "odometry":
                 vs.add_pose(p["time"], p["belief"])
             elif ev.kind == "bearing":

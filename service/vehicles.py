@@ -56,7 +56,7 @@ from robustloc.bridges.autopilot import (
     StatusText,
     SystemTime,
 )
-from robustloc.graphs.archive import Rows
+from robustloc.graphs.archive import HOT_ROWS, Rows
 
 log = logging.getLogger(__name__)
 
@@ -155,9 +155,10 @@ class VehicleState:
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
 
-    def start_poses(self, t: float, belief) -> None:
-        """The first pose: at vehicle time ``t`` s, believed at ``belief`` (x, y)."""
-        self.pose_times, self.belief = Rows(np.array(float(t))), (float(belief[0]), float(belief[1]))
+    def start_poses(self, t: float, belief, store=None) -> None:
+        """The first pose: at vehicle time ``t`` s, believed at ``belief`` (x, y); ``store``:
+        where the older pose times go (:class:`Rows`)."""
+        self.pose_times, self.belief = Rows(np.array(float(t)), store), (float(belief[0]), float(belief[1]))
 
     def add_pose(self, t: float, belief) -> None:
         """A new pose (an odometry step) at vehicle time ``t`` s, believed at ``belief``."""
@@ -165,8 +166,15 @@ class VehicleState:
         self.belief = (float(belief[0]), float(belief[1]))
 
     def pose_at(self, t: float) -> int:
-        """Index of the newest pose at or before vehicle time ``t`` (1 ns; 0 before the first)."""
-        return max(int(np.searchsorted(self.pose_times.array, t + 1e-9, side="right")) - 1, 0)
+        """Index of the newest pose at or before vehicle time ``t`` (1 ns; 0 before the first).
+        The times are sorted, so a time within the newest HOT_ROWS poses (every bearing the
+        reorder window admits) is looked up there alone."""
+        times = self.pose_times
+        lo = max(len(times) - HOT_ROWS, 0)
+        tail = times[lo:]
+        if lo and t + 1e-9 < tail[0]:
+            lo, tail = 0, times.array
+        return max(lo + int(np.searchsorted(tail, t + 1e-9, side="right")) - 1, 0)
 
     def remember(self, key: tuple, azimuth: float, t: float, window: float) -> None:
         """Record an accepted bearing's key ``(sensor, seq, time)`` and azimuth for the

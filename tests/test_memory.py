@@ -1,14 +1,16 @@
-"""Memory per service step stays compact: what one step (a pose and a bearing) leaves
-behind in Python's allocations is a few hundred bytes of numpy rows, not the kilobyte of
-per-step Python objects (tuples, floats, small arrays) it used to be.
+"""Memory per service step is bounded: once the records' hot tails are full, what one
+step (a pose and a bearing) leaves behind in Python's allocations is a few bytes, not the
+few hundred bytes of numpy rows (nor the kilobyte of per-step Python objects) it used to
+be: the older rows are in the history file beside the journal (service.history).
 
 The service's own step in process (``benchmarks/step.py``'s rover: ServiceCore, a real
 SQLite journal and its writer process, posterior-d plans), traced with tracemalloc from
-step N1 to N2. Only allocations made in the estimator's records (``graphs/``) and the
-intake (``service/intake.py``, ``service/recovery.py``) are counted: the structures that
-are bounded by design (the telemetry history, the duplicate-check keys, both a few
-thousand entries) fill up over the first few thousand steps and would hide the per-step
-figure in a CI-sized run.
+step N1 to N2, with the hot tail cut to HOT rows so that a CI-sized run reaches the
+steady state a mission reaches after 2 x 4096 steps. Only allocations made in the
+estimator's records (``graphs/``) and the intake (``service/intake.py``,
+``service/recovery.py``) are counted: the structures that are bounded by design (the
+telemetry history, the duplicate-check keys, both a few thousand entries) fill up over
+the first few thousand steps and would hide the per-step figure in a CI-sized run.
 """
 
 from __future__ import annotations
@@ -21,16 +23,18 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from step import Rover  # the in-process rover of benchmarks/step.py
 
+from robustloc.graphs import archive
 from robustloc.service.config import ServiceConfig
 from robustloc.service.journal import Journal
 
 N1, N2 = 800, 2400
-#: bytes a step. Measured 2026-12-16 in this window: 423 (the numpy rows of a step: bearing
-#: log 40, archive row 64, planner cache 24, pose 24, odometry step 24, random walk 48, pose
-#: time 8, and the growable arrays' 25 % steps, which land 1.18x that many rows in this
-#: window); 765 with the per-step Python objects this replaced (a tuple of an ndarray and a
-#: float per odometry step, a list of pose times, of believed positions, of update marks).
-BOUND = 600.0
+#: rows each record keeps in memory in this test (the service's is archive.HOT_ROWS)
+HOT = 256
+#: bytes a step. Measured 2026-12-16 in this window: MEASURED; 423 with every row in memory
+#: (bearing log 40, archive row 64, planner cache 24, pose 24, odometry step 24, random walk
+#: 48, pose time 8, and the growable arrays' slack), 765 with the per-step Python objects
+#: those rows replaced.
+BOUND = 60.0
 
 COUNTED = [tracemalloc.Filter(True, p) for p in ("*/graphs/*.py", "*/service/intake.py", "*/service/recovery.py")]
 
@@ -39,7 +43,8 @@ def traced(snapshot: tracemalloc.Snapshot) -> int:
     return sum(s.size for s in snapshot.filter_traces(COUNTED).statistics("filename"))
 
 
-def test_memory_per_step_is_bounded(tmp_path):
+def test_memory_per_step_is_bounded(tmp_path, monkeypatch):
+    monkeypatch.setattr(archive, "HOT_ROWS", HOT)
     with Journal(tmp_path / "journal.db") as journal:
         rover = Rover(journal, "posterior-d", ServiceConfig().lag)
         for _ in range(N1):
@@ -55,7 +60,8 @@ def test_memory_per_step_is_bounded(tmp_path):
         finally:
             tracemalloc.stop()
         assert len(rover.core.est.bearings) >= N2   # every step took its bearing
+        assert len(rover.core.est.bearings) - rover.core.est.bearings.rows._cold <= 2 * HOT   # the rest spilled
         assert rover.core.counters["command.target"] >= N2 - 1
     per_step = (after - before) / (N2 - N1)
     print(f"\n{per_step:.0f} B a step traced in the records, steps {N1} -> {N2}")
-    assert 0 < per_step < BOUND
+    assert per_step < BOUND
