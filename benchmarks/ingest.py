@@ -21,7 +21,6 @@ of the journal's writer process, which is the service's too), and, last, one JSO
 from __future__ import annotations
 
 import argparse
-import ctypes
 import gc
 import json
 import math
@@ -43,6 +42,7 @@ from robustloc.bridges.messages import Bearing
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
+from robustloc.service.heap import trim_heap
 from robustloc.service.journal import Journal
 
 SIGMA = math.radians(10.0) / math.sqrt(3.0)
@@ -66,10 +66,7 @@ def settled_rss_mb() -> float:
     """RSS once garbage is collected and glibc has returned its free pages (what the
     process keeps, as opposed to what the allocator still holds from the burst)."""
     gc.collect()
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
+    trim_heap()
     return rss_mb()
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import gc
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -147,3 +148,43 @@ def test_the_service_spills_to_unlinked_files_beside_its_journal(tmp_path, small
         del rover, est
     gc.collect()
     assert _history_fds(tmp_path) == []        # closed with the rows
+
+
+_TRIM_PROBE = """
+import ctypes, sys
+from robustloc.service.heap import pin_mmap_threshold, trim_heap
+def rss_kb():
+    with open("/proc/self/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS:"))
+pin_mmap_threshold()
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+blocks = []
+for _ in range(512):                     # 32 MB of 64 kB blocks, below the mmap threshold: the heap
+    p = libc.malloc(64 << 10)
+    ctypes.memset(p, 1, 64 << 10)
+    blocks.append(p)
+before = rss_kb()
+for i, p in enumerate(blocks):
+    if i % 8:                            # every eighth stays: the freed pages lie between live blocks
+        libc.free(p)
+freed = rss_kb()
+trimmed = trim_heap() if sys.argv[1] == "trim" else None
+print(trimmed, before - freed, before - rss_kb())
+"""
+
+
+def test_trim_heap_gives_the_free_pages_between_live_blocks_back():
+    """service.heap.trim_heap, in a fresh process: 28 MB freed between live heap blocks stay
+    resident after free(); trimmed, they go back to the OS."""
+    def probe(mode: str) -> list[str]:
+        return subprocess.run([sys.executable, "-c", _TRIM_PROBE, mode], capture_output=True, text=True,
+                              timeout=60, check=True).stdout.split()
+
+    trimmed, at_free, after = probe("trim")
+    assert trimmed == "True"
+    assert int(at_free) < 4 << 10              # free() alone kept them
+    assert int(after) >= 20 << 10              # the trim gave them back
+    _none, _at_free, untrimmed = probe("none")
+    assert int(untrimmed) < 4 << 10
