@@ -150,6 +150,8 @@ class Rows:
         return self._n
 
     def __getitem__(self, k):
+        if not self._cold:                 # every row in memory: numpy's own indexing
+            return self._a[:self._n][k]
         if isinstance(k, tuple):
             rows = self[k[0]]
             return rows[k[1:]] if np.ndim(k[0]) == 0 and not isinstance(k[0], slice) else rows[(slice(None),) + k[1:]]

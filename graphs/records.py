@@ -248,7 +248,8 @@ class EstimatorBase:
         # number of bearings at each of the last lag + 1 updates (all bearing_arrays needs;
         # the journal holds every update)
         self._update_marks: collections.deque = collections.deque(maxlen=self.config.lag + 1)
-        self._ba = Rows.empty(3, store)         # bearing_arrays cache: rows (x, y, world azimuth)
+        self._ba_pos = Rows.empty(2, store)     # bearing_arrays cache: positions (x, y)
+        self._ba_m = Rows.empty(1, store)       # and world azimuths (rad)
 
     # -- input ---------------------------------------------------------------------------
     def add_vehicle(self, vehicle: int, start_pose) -> None:
@@ -334,22 +335,21 @@ class EstimatorBase:
         lag = self.config.lag
         marks = self._update_marks
         fresh_from = marks[-lag - 1] if len(marks) > lag else 0
-        cache = self._ba
-        start = min(fresh_from, len(cache))
+        pos, az_w = self._ba_pos, self._ba_m
+        start = min(fresh_from, len(pos))
         rows = self.bearings.rows[start:n]
         az, body = rows[:, 2], rows[:, 3] > 0
         poses = self._poses_at(start, n)
         w = np.where(body, az + poses[:, 2], az)
-        fresh = np.empty((n - start, 3))
-        fresh[:, :2] = poses[:, :2]
-        fresh[:, 2] = np.pi - np.mod(np.pi - w, 2.0 * np.pi)
-        have = len(cache) - start
+        m = (np.pi - np.mod(np.pi - w, 2.0 * np.pi))[:, None]
+        have = len(pos) - start
         if have:
-            cache[start:start + have] = fresh[:have]
-        for row in fresh[have:]:
-            cache.append(row)
-        every = cache.array
-        return every[:, :2].copy(), every[:, 2].copy()
+            pos[start:start + have] = poses[:have, :2]
+            az_w[start:start + have] = m[:have]
+        for i in range(have, n - start):
+            pos.append(poses[i, :2])
+            az_w.append(m[i])
+        return pos.array.copy(), az_w.array[:, 0].copy()
 
     def pose(self, vehicle: int) -> np.ndarray:
         """Latest pose estimate (x, y, theta) of ``vehicle``."""
