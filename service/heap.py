@@ -4,8 +4,8 @@ freed heap pages go back.
 A long mission allocates O(K) numpy temporaries (the planner's bearing arrays, the
 archive's full builds) that grow with the mission: each is a little larger than the
 freed one before it, so glibc places it higher on the heap and the freed pages below
-stay resident though unused (measured on the estimator alone: about 730 bytes a step of
-free heap kept, with no live growth). :func:`pin_mmap_threshold` sends every allocation
+stay resident though unused: RSS that grows with the mission while the live heap does
+not. :func:`pin_mmap_threshold` sends every allocation
 of a megabyte or more to its own mapping; :func:`trim_heap`, called every TRIM_EVERY
 updates by :class:`~robustloc.service.core.ServiceCore`, hands the free pages of the
 heap back (``malloc_trim``).
@@ -17,7 +17,7 @@ import ctypes
 
 MMAP_THRESHOLD = 1 << 20  # bytes: allocations this large always get their own mapping (glibc)
 M_MMAP_THRESHOLD = -3     # mallopt() parameter number (malloc.h)
-#: updates between two heap trims (50 s at 20 Hz; a trim costs about a millisecond)
+#: updates between two heap trims (50 s at 20 Hz; a trim costs well under a millisecond)
 TRIM_EVERY = 1000
 
 

@@ -30,10 +30,11 @@ from robustloc.service.journal import Journal
 N1, N2 = 800, 2400
 #: rows each record keeps in memory in this test (the service's is archive.HOT_ROWS)
 HOT = 256
-#: bytes a step. Measured 2026-12-16 in this window: MEASURED; 423 with every row in memory
-#: (bearing log 40, archive row 64, planner cache 24, pose 24, odometry step 24, random walk
-#: 48, pose time 8, and the growable arrays' slack), 765 with the per-step Python objects
-#: those rows replaced.
+#: bytes a step. Measured 2026-12-16 in this window: 26 (10 of them the archive frame's
+#: normal equations growing with its keyframe count, bounded); 423 with every row in
+#: memory (bearing log 40, archive row 72, planner cache 24, pose 24, odometry step 24,
+#: random walk 48, pose time 8, and the growable arrays' slack), 765 with the per-step
+#: Python objects those rows replaced.
 BOUND = 60.0
 
 COUNTED = [tracemalloc.Filter(True, p) for p in ("*/graphs/*.py", "*/service/intake.py", "*/service/recovery.py")]
