@@ -231,46 +231,61 @@ def test_config_rejects_bad_robust_settings(field, value):
         replace(E.EstimatorConfig(), **{field: value})
 
 
-def _streamed(per_pose, seed, frame):
-    """60 steps of 0.2 m on a widening curve, odometry at 50x the paper's bounds (50 % of
-    the step, 5 deg), ``per_pose`` bearings of sigma 0.01 rad at every pose, lag 5."""
+def _drive(seed, emit, odometry=0.5, start_std=None, heading_std=None):
+    """60 steps of 0.2 m on a widening curve (heading 0.1 k at step k), odometry of
+    ``odometry`` times the step and 5 deg, lag 5; after each step ``emit(est, rng,
+    positions, heading)`` adds its bearings (``positions``: the true ones so far). With
+    ``start_std`` the start prior has that std and the true start is drawn from it.
+    Returns the last snapshot and the batch optimum on the same records."""
     rng = np.random.default_rng(seed)
-    est = E.GraphEstimator(E.EstimatorConfig(lag=5, motion=MotionNoise(0.5, math.radians(5.0)), bearing_std=0.01))
-    src, pos = np.array([6.0, 4.0]), np.zeros(2)
+    extra = {} if start_std is None else {"start_position_std": start_std}
+    est = E.GraphEstimator(E.EstimatorConfig(lag=5, motion=MotionNoise(odometry, math.radians(5.0)), bearing_std=0.01,
+                                             heading_std=heading_std, **extra))
+    pos = [np.zeros(2) if start_std is None else rng.normal(0.0, start_std, 2)]
     est.add_vehicle(1, (0.0, 0.0, 0.0))
     for k in range(60):
         h = 0.1 * k
         d = 0.2 * np.array([math.cos(h), math.sin(h)])
         est.add_odometry(1, d, h)
-        pos = pos + d * (1 + rng.uniform(-0.5, 0.5))
-        for _ in range(per_pose):
-            z = azimuth(src, pos) + rng.normal(0.0, 0.01)
-            est.add_bearing(1, z if frame == "world" else wrap_angle(z - h), sigma=0.01, frame=frame)
+        pos.append(pos[-1] + d * (1 + rng.uniform(-odometry, odometry)))
+        emit(est, rng, pos, h)
         snap = est.update()
     return snap, batch_optimum(est)
 
 
-def _tagged_earlier(seed, back, heading_std, lag=5, steps=60):
-    """60 steps of :func:`_streamed`'s drive; each step, three body-frame bearings of sigma
-    0.01 rad on the pose ``back`` poses before the latest (the start pose while there is
-    none), as a sensor whose readings arrive late would tag them."""
-    rng = np.random.default_rng(seed)
-    est = E.GraphEstimator(E.EstimatorConfig(lag=lag, motion=MotionNoise(0.5, math.radians(5.0)), bearing_std=0.01,
-                                             heading_std=heading_std))
-    src, pos = np.array([6.0, 4.0]), [np.zeros(2)]
-    est.add_vehicle(1, (0.0, 0.0, 0.0))
-    for k in range(steps):
-        h = 0.1 * k
-        d = 0.2 * np.array([math.cos(h), math.sin(h)])
-        est.add_odometry(1, d, h)
-        pos.append(pos[-1] + d * (1 + rng.uniform(-0.5, 0.5)))
+#: the source of :func:`_drive`'s runs
+STREAM_SOURCE = np.array([6.0, 4.0])
+
+
+def _streamed(per_pose, seed, frame):
+    """:func:`_drive` with ``per_pose`` bearings of sigma 0.01 rad at every pose."""
+    def emit(est, rng, pos, h):
+        for _ in range(per_pose):
+            z = azimuth(STREAM_SOURCE, pos[-1]) + rng.normal(0.0, 0.01)
+            est.add_bearing(1, z if frame == "world" else wrap_angle(z - h), sigma=0.01, frame=frame)
+    return _drive(seed, emit)
+
+
+def _within_the_batch(snap, best, gap, low=0.85, high=1.2, label=None):
+    """The source covariance's determinant within [low, high] of the batch optimum's, and
+    the estimate within ``gap`` batch standard deviations of it."""
+    ratio = np.linalg.det(snap.source_cov) / np.linalg.det(best.source_cov)
+    assert low < ratio < high, (label, ratio)
+    d = snap.source - best.source
+    assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < gap, label
+
+
+def _tagged_earlier(seed, back, heading_std):
+    """:func:`_drive`; each step, three body-frame bearings of sigma 0.01 rad on the pose
+    ``back`` poses before the latest (the start pose while there is none), as a sensor
+    whose readings arrive late would tag them."""
+    def emit(est, rng, pos, h):
         j = max(0, len(pos) - 1 - back)
         heading = 0.1 * (j - 1) if j else 0.0     # the heading measured after the step that reached pose j
         for _ in range(3):
-            z = azimuth(src, pos[j]) + rng.normal(0.0, 0.01)
+            z = azimuth(STREAM_SOURCE, pos[j]) + rng.normal(0.0, 0.01)
             est.add_bearing(1, wrap_angle(z - heading), sigma=0.01, frame="body", pose_index=j)
-        snap = est.update()
-    return snap, batch_optimum(est)
+    return _drive(seed, emit, heading_std=heading_std)
 
 
 @pytest.mark.parametrize("heading_std", [1e-3, None])
@@ -280,57 +295,31 @@ def test_body_frame_bearings_on_earlier_poses_keep_the_batch_covariance(heading_
     ratio was 0.48 with a 1e-3 rad heading std and 1.52 with the default)."""
     for seed, back in ((0, 1), (1, 3)):
         snap, best = _tagged_earlier(seed, back, heading_std)
-        ratio = np.linalg.det(snap.source_cov) / np.linalg.det(best.source_cov)
-        assert 0.85 < ratio < 1.2, (seed, back, ratio)
-        d = snap.source - best.source
-        assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < 0.7, (seed, back)
+        _within_the_batch(snap, best, 0.7, label=(seed, back))
 
 
 def test_a_pose_with_both_frames_keeps_the_batch_covariance():
     """One world-frame and three body-frame bearings a pose, 50x odometry and the default
     5 deg heading: all share the position's error, only the body-frame ones the heading's
     (the archive took one shared variance for the pose: determinant ratio 0.62-0.69)."""
+    def emit(est, rng, pos, h):
+        est.add_bearing(1, azimuth(STREAM_SOURCE, pos[-1]) + rng.normal(0.0, 0.01), sigma=0.01)
+        for _ in range(3):
+            z = azimuth(STREAM_SOURCE, pos[-1]) + rng.normal(0.0, 0.01)
+            est.add_bearing(1, wrap_angle(z - h), sigma=0.01, frame="body")
     for seed in (0, 1):
-        rng = np.random.default_rng(seed)
-        est = E.GraphEstimator(E.EstimatorConfig(lag=5, motion=MotionNoise(0.5, math.radians(5.0)), bearing_std=0.01))
-        src, pos = np.array([6.0, 4.0]), np.zeros(2)
-        est.add_vehicle(1, (0.0, 0.0, 0.0))
-        for k in range(60):
-            h = 0.1 * k
-            d = 0.2 * np.array([math.cos(h), math.sin(h)])
-            est.add_odometry(1, d, h)
-            pos = pos + d * (1 + rng.uniform(-0.5, 0.5))
-            est.add_bearing(1, azimuth(src, pos) + rng.normal(0.0, 0.01), sigma=0.01)
-            for _ in range(3):
-                est.add_bearing(1, wrap_angle(azimuth(src, pos) + rng.normal(0.0, 0.01) - h), sigma=0.01, frame="body")
-            snap = est.update()
-        best = batch_optimum(est)
-        ratio = np.linalg.det(snap.source_cov) / np.linalg.det(best.source_cov)
-        assert 0.85 < ratio < 1.2, (seed, ratio)
-        d = snap.source - best.source
-        assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < 0.3, seed
+        snap, best = _drive(seed, emit)
+        _within_the_batch(snap, best, 0.3, label=seed)
 
 
 def test_an_uncertain_start_is_a_free_keyframe_of_the_archive():
     """A start prior of 3 cm with 1 % odometry: the archive keeps the start's spread given
     the anchor (it fixed it, and the determinant ratio to the batch was 0.76-0.80)."""
+    def emit(est, rng, pos, h):
+        est.add_bearing(1, azimuth(STREAM_SOURCE, pos[-1]) + rng.normal(0.0, 0.01), sigma=0.01)
     for seed in (0, 1):
-        rng = np.random.default_rng(seed)
-        est = E.GraphEstimator(E.EstimatorConfig(lag=5, motion=MotionNoise(0.01, math.radians(5.0)), bearing_std=0.01,
-                                                 start_position_std=0.03))
-        src, pos = np.array([6.0, 4.0]), rng.normal(0.0, 0.03, 2)
-        est.add_vehicle(1, (0.0, 0.0, 0.0))
-        for k in range(60):
-            d = 0.2 * np.array([math.cos(0.1 * k), math.sin(0.1 * k)])
-            est.add_odometry(1, d, 0.1 * k)
-            pos = pos + d * (1 + rng.uniform(-0.01, 0.01))
-            est.add_bearing(1, azimuth(src, pos) + rng.normal(0.0, 0.01), sigma=0.01)
-            snap = est.update()
-        best = batch_optimum(est)
-        ratio = np.linalg.det(snap.source_cov) / np.linalg.det(best.source_cov)
-        assert 0.9 < ratio < 1.1, (seed, ratio)
-        d = snap.source - best.source
-        assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < 0.1, seed
+        snap, best = _drive(seed, emit, odometry=0.01, start_std=0.03)
+        _within_the_batch(snap, best, 0.1, low=0.9, high=1.1, label=seed)
 
 
 @pytest.mark.parametrize("per_pose,frame,gap", [(4, "world", 0.6), (20, "world", 0.7), (20, "body", 0.7)])
@@ -343,7 +332,4 @@ def test_several_bearings_a_pose_keep_the_batch_covariance_when_odometry_dominat
     over 10 seeds)."""
     for seed in (0, 1):
         snap, best = _streamed(per_pose, seed, frame)
-        ratio = np.linalg.det(snap.source_cov) / np.linalg.det(best.source_cov)
-        assert 0.85 < ratio < 1.2, (seed, ratio)
-        d = snap.source - best.source
-        assert float(np.sqrt(d @ np.linalg.solve(best.source_cov, d))) < gap, seed
+        _within_the_batch(snap, best, gap, label=seed)
