@@ -27,6 +27,9 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+
+/* graphs.policy.PENDING_R2_FLOOR: the least squared range (m^2) of a pending bearing */
+#define PENDING_R2_FLOOR 1e-24
 #include <math.h>
 #include <string.h>
 
@@ -277,7 +280,8 @@ static PyObject *update(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     double y11 = 0.0, y12 = 0.0, y22 = 0.0;
     for (Py_ssize_t i = 0; i < n; i++) {
         const double dx = src[0] - at[2 * i], dy = src[1] - at[2 * i + 1];
-        const double r2 = dx * dx + dy * dy;
+        double r2 = dx * dx + dy * dy;
+        if (r2 < PENDING_R2_FLOOR) r2 = PENDING_R2_FLOOR;           /* a pending position on the source */
         const double gx = -dy / r2, gy = dx / r2;
         y11 += gx * gx;
         y12 += gx * gy;

@@ -105,7 +105,7 @@ class GraphEstimatorRecovery:
         m = self.world_azimuth(rec)
         e = wrap_angle(math.atan2(self._source[1] - pose[1], self._source[0] - pose[0]) - m)
         g = azimuth_gradient(self._source, pose[:2])
-        var = rec.sigma**2 + (self.config.odometry_heading_std**2 if rec.frame == "body" else 0.0)
+        var = rec.sigma**2 + (self.measured_heading(rec.vehicle, rec.pose_index)[1] if rec.frame == "body" else 0.0)
         joint = self._gate_joint(rec.vehicle, rec.pose_index)
         if joint is not None:
             h = np.r_[-g, g]
@@ -142,8 +142,10 @@ class GraphEstimatorRecovery:
         self._entry_mark = n
         u, m = self.bearing_arrays()
         rows = self.bearings.array
-        sig = np.sqrt(rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, self.config.odometry_heading_std**2, 0.0))
         c = self.config
+        # a body-frame bearing's heading variance (records.measured_heading's): the start prior's on pose 0
+        heading_var = np.where(rows[:, 1] == 0, c.start_heading_std**2, c.odometry_heading_std**2)
+        sig = np.sqrt(rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, heading_var, 0.0))
         try:
             starts = tuple(p for p in (x, self._entry_try[1] if self._entry_try else None) if p is not None)
             sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=starts, refine=2)

@@ -270,6 +270,12 @@ def usable_estimate(know: Knowledge) -> bool:
     return ahead > 0.0 and math.hypot(sx - float(know.current[0]), sy - float(know.current[1])) > 0.0
 
 
+#: the least squared range (m^2) a pending bearing is predicted from: a vehicle whose
+#: target is the source estimate itself gives a finite (if very large) information
+#: instead of a division by zero (the compiled kernel uses the same floor)
+PENDING_R2_FLOOR = 1e-24
+
+
 def predicted_update(joint: np.ndarray, source: np.ndarray, at, sigma: float) -> np.ndarray:
     """(u_K, s) covariance after other vehicles' predicted bearings of the source from ``at``
     ((2,) or (P, 2); their own position uncertainty is not in ``joint``): the first-order
@@ -292,6 +298,8 @@ def predicted_update(joint: np.ndarray, source: np.ndarray, at, sigma: float) ->
     for ux, uy in at.tolist():
         dx, dy = sx - ux, sy - uy
         r2 = dx * dx + dy * dy
+        if r2 < PENDING_R2_FLOOR:                       # a pending position on the source estimate
+            r2 = PENDING_R2_FLOOR
         gx, gy = -dy / r2, dx / r2                      # models.azimuth_gradient
         y11, y12, y22 = y11 + gx * gx, y12 + gx * gy, y22 + gy * gy
     y11, y12, y22 = y11 / var_m, y12 / var_m, y22 / var_m

@@ -190,9 +190,9 @@ class BearingLog(_RowLog):
         self._own: dict[int, list[int]] = {}    # vehicle -> [first, latest] bearing index
 
     def append(self, rec: BearingRecord) -> None:
-        own = self._own.setdefault(rec.vehicle, [len(self), len(self)])
-        own[1] = len(self)
+        k = len(self)
         self._rows.append((rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if rec.frame == "body" else 0.0, rec.sigma))
+        self._own.setdefault(rec.vehicle, [k, k])[1] = k    # after the row is in (a spill may fail)
 
     def own(self, vehicle: int) -> tuple[int | None, int | None]:
         """Indices of ``vehicle``'s first and latest bearing, or (None, None); O(1)."""

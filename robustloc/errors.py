@@ -43,5 +43,10 @@ class SecurityError(RobustlocError):
     """A key file, signature or access rule refused an operation."""
 
 
+class StorageError(RobustlocError):
+    """The project's own storage (the journal, the estimator's history file) could not be
+    written or read back: a service must fail-stop, not treat it as a refused input."""
+
+
 class TransportError(RobustlocError):
     """A Zenoh session, socket or link could not be opened or used."""

@@ -13,10 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from robustloc.errors import ConfigError, RobustlocError
+from robustloc.errors import ConfigError, RobustlocError, StorageError
 from robustloc.service.config import PLAN_CPU_LIMIT
 from robustloc.service.intake import MAX_PAYLOAD
-from robustloc.service.journal import JournalError
 from robustloc.service.vehicles import Control, Link, Mission
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
@@ -173,7 +172,7 @@ class ServiceApi:
                     raise ConfigError(usage)
                 return {"ok": True, "mission": self.mission_command(cmd, veh)}
             return {"ok": False, "error": f"unknown queryable {name}"}
-        except JournalError:
+        except StorageError:
             raise   # not a refused request: the service cannot go on (fail-stop)
         except RobustlocError as exc:
             return {"ok": False, "error": str(exc)}

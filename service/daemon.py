@@ -40,7 +40,7 @@ from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
-from robustloc.errors import ConfigError, RobustlocError
+from robustloc.errors import ConfigError, RobustlocError, StorageError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.heap import pin_mmap_threshold
@@ -407,9 +407,10 @@ class Service:
                     self._refresh_snapshots()
             core.shutdown()   # stopping: leave no vehicle driving with nobody watching
             self._refresh_snapshots()
-        except JournalError as exc:   # fail-stop on a known cause (disk full, I/O error): one line
+        except StorageError as exc:   # fail-stop on a known cause (disk full, I/O error): one line
             self.error = exc
-            log.error("service stopped: the journal cannot write (%s); nothing more is accepted", exc)
+            what = "the journal" if isinstance(exc, JournalError) else "the estimator's history file"
+            log.error("service stopped: %s cannot write (%s); nothing more is accepted", what, exc)
         except BaseException as exc:  # noqa: BLE001 - reported, then the heartbeat stops
             self.error = exc
             log.exception("service worker died: %s", exc)
@@ -425,7 +426,7 @@ class Service:
                 core.handle_mavlink(item[1], item[2], now)
             elif kind == "query":
                 self._answer(core, item[1], item[2], item[3])
-        except JournalError:
+        except StorageError:
             raise   # fail-stop: nothing more is accepted or commanded, the heartbeat stops
         except RobustlocError as exc:
             core.reject(kind, str(exc))

@@ -23,7 +23,7 @@ import tempfile
 import weakref
 from pathlib import Path
 
-from robustloc.errors import EstimationError
+from robustloc.errors import StorageError
 
 
 class SpillFile:
@@ -35,7 +35,7 @@ class SpillFile:
             self._file = tempfile.TemporaryFile(  # noqa: SIM115 (lives as long as its Rows)
                 dir=directory, prefix=".robustloc-history-", buffering=0)
         except OSError as exc:
-            raise EstimationError(f"cannot make the estimator's history file in {directory}: {exc}") from exc
+            raise StorageError(f"cannot make the estimator's history file in {directory}: {exc}") from exc
         self._fd = self._file.fileno()
         weakref.finalize(self, self._file.close)
 
@@ -46,7 +46,7 @@ class SpillFile:
                 done = os.pwrite(self._fd, view, offset)
                 view, offset = view[done:], offset + done
         except OSError as exc:
-            raise EstimationError(f"cannot write the estimator's history file: {exc}") from exc
+            raise StorageError(f"cannot write the estimator's history file: {exc}") from exc
 
     def read(self, offset: int, size: int) -> bytes:
         try:
@@ -54,10 +54,10 @@ class SpillFile:
             while len(data) < size:
                 more = os.pread(self._fd, size - len(data), offset + len(data))
                 if not more:
-                    raise EstimationError(f"the estimator's history file ends before byte {offset + size}")
+                    raise StorageError(f"the estimator's history file ends before byte {offset + size}")
                 data += more
         except OSError as exc:
-            raise EstimationError(f"cannot read the estimator's history file: {exc}") from exc
+            raise StorageError(f"cannot read the estimator's history file: {exc}") from exc
         return data
 
 

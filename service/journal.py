@@ -41,7 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from robustloc.errors import ConfigError, RobustlocError
+from robustloc.errors import ConfigError, StorageError
 from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHEMA, frame, write_all
 
 __all__ = ["KINDS", "SCHEMA", "INSERT", "ONE_STATEMENT", "Journal", "JournalError", "JournalEvent", "Durable",
@@ -75,7 +75,7 @@ class JournalEvent:
     wall: float
 
 
-class JournalError(RobustlocError):
+class JournalError(StorageError):
     """The journal could not make a transaction durable (disk full, I/O error, its writer
     process gone): nothing of that transaction counts as written, and the service must not
     act on it."""

@@ -4,27 +4,33 @@ estimates, bit for bit, as one that keeps them in memory."""
 
 from __future__ import annotations
 
+import errno
 import gc
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from robustloc.errors import EstimationError
+from robustloc.errors import StorageError
 from robustloc.graphs import archive
 from robustloc.graphs import estimator as E
 from robustloc.graphs.archive import Rows
+from robustloc.service import history
 from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import WATCHDOG, Service
 from robustloc.service.history import SpillFile, spill_beside
-from robustloc.service.journal import Journal
+from robustloc.service.journal import Journal, JournalError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from conftest import wait_until
 from step import Rover  # the in-process rover of benchmarks/step.py
 from test_estimator import drive
+from test_service import Mission
 
 
 @pytest.fixture
@@ -81,9 +87,9 @@ def test_spill_file_errors_are_one_line(tmp_path):
     f = SpillFile(tmp_path)
     f.write(0, b"\x01" * 16)
     assert f.read(8, 8) == b"\x01" * 8
-    with pytest.raises(EstimationError, match="ends before byte 32"):
+    with pytest.raises(StorageError, match="ends before byte 32"):
         f.read(16, 16)
-    with pytest.raises(EstimationError, match="cannot make the estimator's history file"):
+    with pytest.raises(StorageError, match="cannot make the estimator's history file"):
         SpillFile(tmp_path / "missing")
     assert os.listdir(tmp_path) == []         # unlinked: nothing of it has a name
 
@@ -148,6 +154,27 @@ def test_the_service_spills_to_unlinked_files_beside_its_journal(tmp_path, small
         del rover, est
     gc.collect()
     assert _history_fds(tmp_path) == []        # closed with the rows
+
+
+def test_the_service_stops_when_its_history_file_cannot_be_written(tmp_path, small_hot, monkeypatch):
+    """A full disk under the history file is the service's own storage failing, like the
+    journal's: the worker fail-stops (the heartbeat goes quiet) instead of rejecting the
+    input and going on with records applied in part. What was accepted is in the journal."""
+    def full(fd, data, offset):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    m = Mission(tmp_path, steps=200)
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            monkeypatch.setattr(history.os, "pwrite", full)
+            m.start_sims()
+            assert wait_until(lambda: svc.error is not None, 60), "the worker did not stop"
+            assert isinstance(svc.error, StorageError) and not isinstance(svc.error, JournalError)
+            assert "history file" in str(svc.error) and "No space left" in str(svc.error)
+            assert wait_until(lambda: time.monotonic() - svc._alive > WATCHDOG, 10)   # heartbeat quiet
+            assert svc.core.est.step < 200
+        m.stop_sims()
+    finally:
+        m.close()
 
 
 _TRIM_PROBE = """

@@ -292,6 +292,26 @@ def test_pending_update_compiled_is_the_float_path_bit_for_bit(monkeypatch):
         ref = joint - c @ np.linalg.solve(np.eye(2) + y @ joint[2:, 2:], y) @ c.T
         assert np.abs(compiled - 0.5 * (ref + ref.T)).max() <= 1e-12 * np.abs(joint).max()
 
+def test_a_pending_position_on_the_source_estimate_gives_a_finite_update(monkeypatch):
+    """Another vehicle's target can be the source estimate itself (a rule that drives onto
+    the source): the predicted bearing's range is floored, both paths give the same finite
+    covariance, and it is no larger than before the update."""
+    from robustloc.graphs import planner
+
+    kernel = planner._kernel
+    a = np.random.default_rng(3).normal(size=(4, 4))
+    joint = a @ a.T * 1e-3 + np.eye(4) * 1e-4
+    src = np.array([0.3, 0.7])
+    at = np.array([src, src + [0.5, 0.0]])
+    out = []
+    for k in ((kernel,) if kernel is not None else ()) + (None,):
+        monkeypatch.setattr(planner, "_kernel", k)
+        out.append(predicted_update(joint, src, at, 0.1))
+    assert all(np.all(np.isfinite(o)) for o in out)
+    assert all(np.array_equal(o, out[0]) for o in out)
+    assert np.linalg.eigvalsh(joint - out[0]).min() > -1e-12   # information only adds
+
+
 # --- the service's worker and the comparison choose the same heading ---------------------
 
 class Outputs:
