@@ -176,14 +176,14 @@ class Rows:
         if self._cold == 0:
             self._a[:self._n][k] = value
             return
-        idx = np.arange(self._n)[k]
+        key, cols = (k[0], k[1:]) if isinstance(k, tuple) else (k, ())
+        idx = np.atleast_1d(np.arange(self._n)[key])
         rows = np.array(self[idx], dtype=float)
-        rows[...] = value
-        for i, row in zip(np.atleast_1d(idx), rows.reshape((-1,) + self._a.shape[1:])):
-            if i >= self._cold:
-                self._a[i - self._cold] = row
-            else:
-                self._store.write(int(i) * self._row_bytes, row.tobytes())
+        rows[(slice(None),) + cols] = value
+        hot = idx >= self._cold
+        self._a[idx[hot] - self._cold] = rows[hot]           # the hot tail in one assignment
+        for i, row in zip(idx[~hot], rows[~hot]):
+            self._store.write(int(i) * self._row_bytes, row.tobytes())
 
     @property
     def array(self) -> np.ndarray:

@@ -74,6 +74,25 @@ def test_spilled_rows_read_back_as_written(tmp_path, small_hot, shape):
     np.testing.assert_array_equal(rows.array, ref)
 
 
+def test_spilled_rows_take_writes_as_numpy_does(tmp_path, small_hot):
+    """Rows, cells and column ranges written into a spilled Rows (cold and hot rows alike)
+    land where numpy puts them."""
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        ref = rng.normal(size=(60, 3))
+        rows = Rows(ref[0], store=lambda: SpillFile(tmp_path))
+        for row in ref[1:]:
+            rows.append(row)
+        assert rows._cold > 0
+        for k in (int(rng.integers(-60, 60)), slice(int(rng.integers(0, 30)), int(rng.integers(30, 60))),
+                  rng.permutation(60)[:5], (int(rng.integers(0, 60)), 2), (slice(10, 50), 1),
+                  (rng.permutation(60)[:4], slice(0, 2))):
+            value = rng.normal(size=np.shape(ref[k]))
+            ref[k] = value
+            rows[k] = value
+            assert np.array_equal(rows.array, ref), k
+
+
 def test_rows_without_a_store_stay_views():
     rows = Rows.empty(2)
     for k in range(100):
