@@ -509,3 +509,38 @@ def test_importing_robustloc_limits_blas_to_one_thread():
     got = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
                          check=True)
     assert got.stdout.strip() == "2"
+
+
+def test_stored_factor_indices_name_their_factors_while_slots_are_reused():
+    """iSAM2 reuses removed factors' slots (findUnusedFactorSlots): every index the
+    estimator keeps (window bearings, merged groups, archive factors) must still name a
+    factor on the keys it was stored for, or a later removal would drop another factor.
+    Streaming 0-6 bearings a step, late bearings on earlier poses, 120 steps, lag 5."""
+    from robustloc.graphs.keys import SOURCE_KEY
+    rng = np.random.default_rng(0)
+    est = E.GraphEstimator(E.EstimatorConfig(lag=5, motion=MotionNoise(0.5, math.radians(5.0)), bearing_std=0.01))
+    src, pos = np.array([6.0, 4.0]), [np.zeros(2)]
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    checked = 0
+    for k in range(120):
+        h = 0.1 * k
+        d = 0.2 * np.array([math.cos(h), math.sin(h)])
+        est.add_odometry(1, d, h)
+        pos.append(pos[-1] + d * (1 + rng.uniform(-0.5, 0.5)))
+        for _ in range(int(rng.integers(0, 7))):
+            est.add_bearing(1, azimuth(src, pos[-1]) + rng.normal(0.0, 0.01), sigma=0.01)
+        if k > 3 and rng.random() < 0.5:
+            j = len(pos) - 1 - int(rng.integers(1, 4))
+            est.add_bearing(1, azimuth(src, pos[j]) + rng.normal(0.0, 0.01), sigma=0.01, pose_index=j)
+        est.update()
+        graph = est._smoother.getFactors()
+        for key, entries in est._window.items():
+            for _rec, idx in entries:
+                assert set(graph.at(idx).keys()) == {key, SOURCE_KEY}, (k, idx)
+                checked += 1
+        for key, groups in est._merged.items():
+            for m in groups.values():
+                assert m.index is None or set(graph.at(m.index).keys()) == {key, SOURCE_KEY}, k
+        for idx in est._chunks.values():
+            assert SOURCE_KEY in set(graph.at(idx).keys()), k
+    assert checked > 500 and est.archived_bearings > 200
