@@ -37,7 +37,7 @@ from robustloc.service.heap import TRIM_EVERY, trim_heap
 from robustloc.service.history import spill_beside
 from robustloc.service.intake import BearingIntake
 from robustloc.service.journal import Journal
-from robustloc.service.recovery import Recovery, apply_event, estimator_config
+from robustloc.service.recovery import Recovery, apply_event, estimator_config, journaled_plan
 from robustloc.service.vehicles import Control, Link, M, Mission, Phase, VehicleControl, VehicleState
 
 log = logging.getLogger(__name__)
@@ -75,15 +75,6 @@ def shown_candidates(dec: Decision, n: int) -> dict[str, tuple]:
     scores = dec.candidate_scores[::k]
     return {"candidates": tuple(dec.candidates[::k].tolist()),
             "candidate_scores": tuple(float(v) if math.isfinite(v) else None for v in scores.tolist())}
-
-
-def journaled_plan(plan: Plan) -> dict[str, Any]:
-    """What the journal keeps of a plan: all but the scored candidates (a view's, not the
-    mission's: they would multiply the journal's size)."""
-    d = plan.to_dict()
-    d.pop("candidates", None)
-    d.pop("candidate_scores", None)
-    return d
 
 
 class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):

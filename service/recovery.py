@@ -12,6 +12,7 @@ written.
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 from robustloc.bridges.messages import Plan
 from robustloc.errors import ConfigError, InputError
@@ -21,6 +22,15 @@ from robustloc.service.journal import JournalEvent
 from robustloc.service.vehicles import Control, Mission, Phase, VehicleState, bearing_key
 
 log = logging.getLogger(__name__)
+
+
+def journaled_plan(plan: Plan) -> dict[str, Any]:
+    """What the journal keeps of a plan: all but the scored candidates (a view's, not the
+    mission's: they would multiply the journal's size)."""
+    d = plan.to_dict()
+    d.pop("candidates", None)
+    d.pop("candidate_scores", None)
+    return d
 
 
 def estimator_config(config: ServiceConfig) -> EstimatorConfig:
@@ -185,10 +195,10 @@ class Recovery:
             finally:
                 vs.telemetry.clear()   # live telemetry only from the vehicle
             vs.plan_time = plan.time
-            plans.append(("plan", vs.vehicle, plan.to_dict()))
+            plans.append((plan, journaled_plan(plan)))
         if plans:
-            self.journal.append_many(plans)
-            for _kind, _v, p in plans:   # what the service now acts on, for whoever watches
-                self.out.publish("plan", Plan.from_dict(p).to_bytes())
+            self.journal.append_many([("plan", p.vehicle, d) for p, d in plans])
+            for p, _d in plans:   # what the service now acts on, for whoever watches (a view: with its candidates)
+                self.out.publish("plan", p.to_bytes())
             self.counters["restore.replanned"] += len(plans)
             log.info("restore: recomputed %d plan(s) of the last update", len(plans))

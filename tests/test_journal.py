@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from robustloc.bridges.messages import Bearing
+from robustloc.bridges.messages import Bearing, Plan
 from robustloc.service.config import ServiceConfig
 from conftest import open_zenoh_pair, wait_until
 from robustloc.service.core import ServiceCore
@@ -139,9 +139,10 @@ class OneRover:
         self.x, self.y = float(target.x), float(target.y)
 
 
-def test_plans_lost_in_a_crash_after_the_send_are_recomputed_identically_on_restore(tmp_path):
+@pytest.mark.parametrize("shown", [0, 12])
+def test_plans_lost_in_a_crash_after_the_send_are_recomputed_identically_on_restore(tmp_path, shown):
     (tmp_path / "live").mkdir()
-    rig = OneRover(tmp_path / "live" / "j.db")
+    rig = OneRover(tmp_path / "live" / "j.db", plan_candidates=shown)
     try:
         for _ in range(12):
             rig.step()
@@ -158,13 +159,19 @@ def test_plans_lost_in_a_crash_after_the_send_are_recomputed_identically_on_rest
         rig.journal.close()
     journal = Journal(crash / "j.db")
     try:
-        core = ServiceCore(rig.config, journal, FakeOutputs(), clock=lambda: 200.0)
+        out = FakeOutputs()
+        plans_out: list[Plan] = []
+        out.publish = lambda topic, payload: plans_out.append(Plan.from_bytes(payload)) if topic == "plan" else None
+        core = ServiceCore(rig.config, journal, out, clock=lambda: 200.0)
         vs = core.vehicles[1]
         assert core.counters["restore.replanned"] == 1
+        # the recomputed plan is published with the view's candidates, journaled without them
+        assert len(plans_out) == 1 and len(plans_out[0].candidates or ()) == shown
         assert vs.phase == "moving"
         assert vs.target == pytest.approx((sent.x, sent.y), abs=1e-5)   # float32 on the wire
         plans = [e.payload for e in journal.events(("plan",))]
         assert len(plans) == 12
+        assert not any("candidates" in p or "candidate_scores" in p for p in plans)
         assert plans[-1]["target"][:2] == pytest.approx(list(vs.target), abs=1e-12)
         assert plans[-1]["target"][:2] == pytest.approx([sent.x, sent.y], abs=1e-5)
         # the live core had made the same decision to the last bit
