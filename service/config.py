@@ -43,6 +43,10 @@ ESTIMATORS = ("graph", "implicit")
 #: expected family) a plan; at the bound a plan takes about 10 ms and 10-20 MB
 #: (``python benchmarks/planner.py``)
 MAX_CANDIDATES = 36_000
+#: candidates a plan may carry for a view (``plan_candidates``): one a degree. They are
+#: built, encoded and published with every plan, on the path to its target; their cost
+#: grows with N (``python benchmarks/plan_message.py``, docs/performance.md)
+MAX_SHOWN_CANDIDATES = 360
 PLAN_BUDGET = 144_000
 #: s of CPU one plan may take; a run-time config change whose trial plan takes longer is refused
 PLAN_CPU_LIMIT = 0.05
@@ -207,8 +211,8 @@ def _validate(c: ServiceConfig) -> None:
         v = getattr(c, name)
         if not lo <= v <= hi:
             raise ConfigError(f"{name} must be in {lo}..{hi}, got {v}")
-    if not 0 <= c.plan_candidates <= MAX_CANDIDATES:
-        raise ConfigError(f"plan_candidates must be in 0..{MAX_CANDIDATES}, got {c.plan_candidates}")
+    if not 0 <= c.plan_candidates <= MAX_SHOWN_CANDIDATES:
+        raise ConfigError(f"plan_candidates must be in 0..{MAX_SHOWN_CANDIDATES}, got {c.plan_candidates}")
     for name in ("max_steps", "max_resends"):
         if getattr(c, name) < 0:
             raise ConfigError(f"{name} must be >= 0, got {getattr(c, name)}")

@@ -31,7 +31,7 @@ from robustloc.bridges.mavlink_link import MavlinkLink, new_mavlink
 from robustloc.bridges.messages import Bearing
 from robustloc.errors import InputError
 from robustloc.graphs.criteria import parse_criterion
-from robustloc.service.config import RUNTIME_KEYS, ServiceConfig
+from robustloc.service.config import MAX_CANDIDATES, MAX_SHOWN_CANDIDATES, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.intake import FUTURE_TOLERANCE, MAX_PAYLOAD
 from robustloc.service.daemon import Service
@@ -407,6 +407,16 @@ def test_fuzz_config_queryable(rig, nightly):
 
     run()
     assert TALLY["config"] >= n_examples(nightly) * BATCH
+
+
+def test_plan_candidates_past_one_a_degree_are_refused_counted_and_change_nothing(rig):
+    for bad in (MAX_SHOWN_CANDIDATES + 1, MAX_CANDIDATES):
+        payload = json.dumps({"plan_candidates": bad}).encode()
+        reply = check_bad(rig, "config", lambda: rig.core.request("config", payload), bad)
+        assert reply["ok"] is False and f"0..{MAX_SHOWN_CANDIDATES}" in reply["error"]
+        assert "\n" not in reply["error"]
+    reply = rig.core.request("config", json.dumps({"plan_candidates": MAX_SHOWN_CANDIDATES}).encode())
+    assert reply["ok"] is True and rig.core.config.plan_candidates == MAX_SHOWN_CANDIDATES
 
 
 mission_spec = st.one_of(
