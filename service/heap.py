@@ -17,7 +17,8 @@ import ctypes
 
 MMAP_THRESHOLD = 1 << 20  # bytes: allocations this large always get their own mapping (glibc)
 M_MMAP_THRESHOLD = -3     # mallopt() parameter number (malloc.h)
-#: updates between two heap trims (50 s at 20 Hz; a trim costs well under a millisecond)
+#: updates between two heap trims (50 s at 20 Hz; a trim walks the whole heap, ``malloc_trim``,
+#: so it runs rarely and after the step's outputs; its cost: docs/performance.md)
 TRIM_EVERY = 1000
 
 
