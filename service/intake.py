@@ -133,9 +133,9 @@ class BearingIntake:
             self.reject("bearing", f"out of order by {vs.last_bearing_time - b.time:.3f} s "
                                    f"> reorder window {self.config.reorder_window} s")
             return
-        if b.time < vs.pose_times[0] - self.config.reorder_window:
+        if b.time < vs.first_pose_time - self.config.reorder_window:
             self.reject("bearing", f"timestamp {b.time:.3f} s predates vehicle {b.vehicle}'s first position "
-                                   f"({vs.pose_times[0]:.3f} s)")
+                                   f"({vs.first_pose_time:.3f} s)")
             return
         if vs.back_since is not None:
             # the telemetry is behind its newest sample: the clock may have restarted, and

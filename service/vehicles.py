@@ -135,6 +135,7 @@ class VehicleState:
     yaw: float = 0.0
     registered: bool = False
     pose_times: Rows | None = None   # vehicle clock s of each pose (8 bytes a pose)
+    first_pose_time: float = -math.inf   # pose_times[0], kept: once spilled it is a read of the file
     belief: tuple[float, float] | None = None   # believed (x, y) of the latest pose (the journal's
     #   odometry events hold every earlier one)
     target: tuple[float, float] | None = None
@@ -170,6 +171,7 @@ class VehicleState:
         """The first pose: at vehicle time ``t`` s, believed at ``belief`` (x, y); ``store``:
         where the older pose times go (:class:`Rows`)."""
         self.pose_times, self.belief = Rows(np.array(float(t)), store), (float(belief[0]), float(belief[1]))
+        self.first_pose_time = float(t)
 
     def add_pose(self, t: float, belief) -> None:
         """A new pose (an odometry step) at vehicle time ``t`` s, believed at ``belief``."""

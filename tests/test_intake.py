@@ -54,6 +54,37 @@ def test_a_reused_bearing_key_with_another_value_is_a_conflict(tmp_path):
         journal.close()
 
 
+def test_the_first_pose_time_is_no_read_of_the_spilled_history(tmp_path, monkeypatch):
+    """Once a vehicle's pose times have spilled to their file, a bearing's checks read
+    nothing back from it (the first pose's time is kept on the vehicle)."""
+    import os
+
+    from robustloc.graphs.archive import HOT_ROWS
+
+    core, journal = _core(tmp_path)
+    try:
+        mav = _mav(1)
+        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(5000, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
+        vs = core.vehicles[1]
+        vs.start_poses(3.0, (0.0, 0.0), core.history)   # a long history: poses 3.0 s .. 4.2 s
+        for k in range(1, 3 * HOT_ROWS):
+            vs.add_pose(3.0 + 1e-4 * k, (0.0, 0.0))
+        assert vs.pose_times.array.size == 3 * HOT_ROWS and vs.first_pose_time == vs.pose_times[0] == 3.0
+        reads = []
+        real = os.pread
+        monkeypatch.setattr(os, "pread", lambda fd, n, off: reads.append(off) or real(fd, n, off))
+        assert vs.pose_times[0] == 3.0 and reads, "the first pose time is not in the file: nothing tested"
+        reads.clear()
+        core.handle_bearing_payload(1, _b(1.5, 0.3, 1), 10.0)     # before the first pose: refused
+        assert "predates" in core.rejections[-1]["reason"] and "(3.000 s)" in core.rejections[-1]["reason"]
+        n = len(core.rejections)
+        core.handle_bearing_payload(1, _b(4.5, 0.3, 2), 10.0)     # after the last pose: taken
+        assert len(core.rejections) == n
+        assert reads == []
+    finally:
+        journal.close()
+
+
 def test_the_sitl_takes_a_re_sent_target_as_the_one_it_has():
     rover = Rover(PRESETS["paper-2016"], seed=1)
     rover.set_mode(15)
