@@ -92,6 +92,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.est = make_estimator(config.estimator, estimator_config(config), self.history)
         self._rule_rng = np.random.default_rng()   # the random baseline's draws only
         self.vehicles = {v: VehicleState(v) for v in config.vehicles}
+        #: the world frame's geodetic origin: the first accepted EKF origin, and which vehicle sent it
+        self.world_frame_origin: tuple[float, float, float] | None = None
+        self.world_origin_from: int | None = None
         self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
         self.counters: Counter = Counter()
         self.rejections: deque = deque(maxlen=MAX_REJECTIONS)
@@ -314,10 +317,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.out.publish("estimate", est.to_bytes())
 
     def world_origin(self) -> tuple[float, float, float] | None:
-        """The geodetic point (lat deg, lon deg, alt m) of the world frame's (0, 0): the EKF
-        origin of the first configured vehicle that sent one (the vehicles share one local
-        frame), None before any has."""
-        return next((vs.origin for vs in self.vehicles.values() if vs.origin is not None), None)
+        """The geodetic point (lat deg, lon deg, alt m) of the world frame's (0, 0): the
+        first EKF origin a vehicle sent, kept (the vehicles share one local frame, and it
+        does not move), None before any has (:meth:`_on_origin`)."""
+        return self.world_frame_origin
 
     def tick(self, now: float) -> None:
         """Periodic work: heartbeat loss, command retries, arrival and bearing timeouts, the

@@ -151,6 +151,7 @@ class VehicleState:
     origin: tuple[float, float, float] | None = None   # its EKF origin (lat deg, lon deg, alt m), GPS_GLOBAL_ORIGIN
     origin_wall: float | None = None  # wall of its first heartbeat, then of the last request for the origin
     origin_requests: int = 0
+    origin_asked: bool = False        # the service's request for the origin awaits its COMMAND_ACK
     unmapped: list = field(default_factory=list)   # Unix-stamped Bearings before the first SYSTEM_TIME
     bearings_used: int = 0           # its bearings the estimator took (its first look is one)
     steps: int = 0
@@ -269,8 +270,14 @@ class VehicleControl:
         elif isinstance(tm, GlobalOrigin):
             self._on_origin(vs, tm)
         elif isinstance(tm, CommandAck):
-            if tm.command == M.MAV_CMD_REQUEST_MESSAGE:   # our request for the origin: the message says
+            if tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
+                # the answer to the service's own request for the origin (:meth:`ask_origins`);
+                # any other (a ground station's) is an ack like the rest
+                vs.origin_asked = False
                 self.counters[f"vehicle.request_message_{'accepted' if tm.accepted else 'refused'}"] += 1
+                if not tm.accepted:
+                    self.reject("mavlink", f"vehicle {vehicle} refused the request for its GPS_GLOBAL_ORIGIN: "
+                                           f"result {tm.result}")
             elif not tm.accepted:
                 self.reject("mavlink", f"vehicle {vehicle} refused command {tm.command}: result {tm.result}")
         elif isinstance(tm, SystemTime):
@@ -288,40 +295,58 @@ class VehicleControl:
             log.debug("vehicle %d: %s", vehicle, tm.text)
 
     def _on_origin(self, vs: VehicleState, o: GlobalOrigin) -> None:
-        """GPS_GLOBAL_ORIGIN: the geodetic point of the vehicle's LOCAL_NED origin."""
+        """GPS_GLOBAL_ORIGIN: the geodetic point of the vehicle's LOCAL_NED origin. The first
+        accepted one is the world frame's (:attr:`world_frame_origin`, latched: the
+        estimator's frame does not move after it); one from a rebooted vehicle (its new EKF
+        origin belongs to no frame the estimator has) and (0, 0) (no origin) are ignored
+        and counted; any other far from the latched one is warned about and counted."""
         if not (math.isfinite(o.alt) and -90.0 <= o.lat <= 90.0 and -180.0 <= o.lon <= 180.0):
             self.reject("mavlink", f"vehicle {vs.vehicle} GPS_GLOBAL_ORIGIN ({o.lat}, {o.lon}, {o.alt}) out of range",
                         publish=False)
             return
+        if vs.link == Link.REBOOTED:
+            self.counters["vehicle.origin_after_reboot"] += 1
+            return
+        if o.lat == 0.0 and o.lon == 0.0:
+            # ArduPilot sends none before its EKF has an origin; zeros are an autopilot's "none"
+            self.counters["vehicle.origin_zero"] += 1
+            log.warning("vehicle %d GPS_GLOBAL_ORIGIN at (0, 0): taken as no origin", vs.vehicle)
+            return
         origin = (o.lat, o.lon, o.alt)
-        if origin != vs.origin:
-            log.info("vehicle %d EKF origin: %.7f, %.7f, %.1f m", vs.vehicle, *origin)
-            vs.origin = origin
-            for other in self.vehicles.values():
-                if other is vs or other.origin is None:
-                    continue
-                apart = math.hypot(*geodetic_to_local(o.lat, o.lon, other.origin[0], other.origin[1]))
-                if apart > ORIGINS_AGREE_M:
-                    # each LOCAL_POSITION_NED (and each target sent back) is about its own
-                    # vehicle's origin: the estimator's one world frame would mix them
-                    self.counters["vehicle.origin_mismatch"] += 1
-                    log.warning("vehicles %d and %d have EKF origins %.2f m apart: their local frames differ and "
-                                "the estimate mixes them; give every vehicle the same origin (SET_GPS_GLOBAL_ORIGIN "
-                                "before its EKF sets one)", other.vehicle, vs.vehicle, apart)
+        if origin == vs.origin:
+            return
+        log.info("vehicle %d EKF origin: %.7f, %.7f, %.1f m", vs.vehicle, *origin)
+        vs.origin = origin
+        world = self.world_frame_origin
+        if world is None:
+            self.world_frame_origin, self.world_origin_from = origin, vs.vehicle
+            return
+        apart = math.hypot(*geodetic_to_local(o.lat, o.lon, world[0], world[1]))
+        if apart > ORIGINS_AGREE_M:
+            # each LOCAL_POSITION_NED (and each target sent back) is about its own vehicle's
+            # origin: the estimator's one world frame would mix them
+            self.counters["vehicle.origin_mismatch"] += 1
+            log.warning("vehicle %d has its EKF origin %.2f m from the world frame's (vehicle %d's, kept): their "
+                        "local frames differ and the estimate mixes them; give every vehicle the same origin "
+                        "(SET_GPS_GLOBAL_ORIGIN before its EKF sets one)", vs.vehicle, apart, self.world_origin_from)
 
     def ask_origins(self, now: float) -> None:
         """Request GPS_GLOBAL_ORIGIN (MAV_CMD_REQUEST_MESSAGE 49) of each vehicle heard for
         ``command_retry`` s without it, at most ORIGIN_REQUESTS times (the announcement at
-        its boot may have gone before the service listened); only of a vehicle the service
-        may command (its link configuring or ready, its clock seen to go on, not an
-        operator's; never a rebooted one)."""
+        its boot may have gone before the service listened). In any mission state (idle
+        before a start too: a view maps through the origin before the first plan): the
+        request only asks the vehicle to send a message, it changes nothing on it. Only of
+        a vehicle whose link is configuring or ready and whose clock was seen to go on;
+        never of one an operator took over, nor of a rebooted one (its new origin would be
+        ignored, :meth:`_on_origin`). Its COMMAND_ACK is told from a ground station's by
+        ``origin_asked``."""
         for vs in self.vehicles.values():
             if vs.origin is not None or vs.origin_wall is None or vs.origin_requests >= ORIGIN_REQUESTS \
                     or vs.link not in (Link.CONFIGURING, Link.READY) or vs.control != Control.SERVICE \
                     or not vs.clock_checked \
                     or now - vs.origin_wall < self.config.command_retry:
                 continue
-            vs.origin_wall, vs.origin_requests = now, vs.origin_requests + 1
+            vs.origin_wall, vs.origin_requests, vs.origin_asked = now, vs.origin_requests + 1, True
             self.counters["command.request_origin"] += 1
             self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle,
                                                        RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)))

@@ -166,3 +166,88 @@ def test_vehicles_with_ekf_origins_apart_are_reported(tmp_path):
         m.stop_sims()
     finally:
         m.close()
+
+
+# ------------------------------------------------------------------ in process: the latch, the acks
+
+def _core(tmp_path, vehicles=(1, 2)):
+    from test_fuzz_service import FakeOutputs
+
+    from robustloc.service.core import ServiceCore
+    from robustloc.service.journal import Journal
+
+    config = ServiceConfig(vehicles=vehicles, journal=str(tmp_path / "j.db"), autostart=False)
+    journal = Journal(config.journal)
+    return ServiceCore(config, journal, FakeOutputs(), clock=lambda: 10.0), journal
+
+
+def _mav(v: int):
+    return M.MAVLink(None, srcSystem=v, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
+
+
+def _send(core, v: int, encode, now: float = 10.0) -> None:
+    """``encode(mav)``'s message from vehicle ``v`` as the service gets it: packed by
+    pymavlink's codec and parsed back."""
+    mav = _mav(v)
+    core.handle_mavlink(v, mav.decode(bytearray(encode(mav).pack(mav))), now)
+
+
+def _origin(core, v: int, lat: float, lon: float, alt: float = 35.0) -> None:
+    _send(core, v, lambda m: m.gps_global_origin_encode(round(lat * 1e7), round(lon * 1e7), round(alt * 1e3)))
+
+
+def test_the_world_origin_is_the_first_accepted_and_stays(tmp_path):
+    """Vehicle 2 reports first, vehicle 1 later and elsewhere: the world origin stays vehicle
+    2's (the mismatch warned about and counted); zeros are no origin; a rebooted vehicle's
+    new EKF origin moves nothing."""
+    core, journal = _core(tmp_path)
+    try:
+        _origin(core, 1, 0.0, 0.0)                    # "no origin yet": not latched
+        assert core.world_origin() is None and core.counters["vehicle.origin_zero"] == 1
+        assert core.vehicles[1].origin is None
+        _origin(core, 2, *ORIGIN)
+        first = _wire_origin(ORIGIN)
+        assert core.world_origin() == pytest.approx(first, abs=1e-9)
+        elsewhere = local_to_geodetic(11.0, 0.0, ORIGIN[0], ORIGIN[1])
+        _origin(core, 1, elsewhere[0], elsewhere[1])
+        assert core.world_origin() == pytest.approx(first, abs=1e-9)     # no flip to vehicle 1's
+        assert core.counters["vehicle.origin_mismatch"] == 1
+        assert core.vehicles[1].origin[0] == pytest.approx(elsewhere[0], abs=1e-7)   # reported per vehicle
+        _origin(core, 1, elsewhere[0], elsewhere[1])                     # the same again: nothing new
+        assert core.counters["vehicle.origin_mismatch"] == 1
+        vs2 = core.vehicles[2]
+        core._rebooted(vs2, 0.5, 10.0)
+        moved = local_to_geodetic(0.0, 30.0, ORIGIN[0], ORIGIN[1])
+        _origin(core, 2, moved[0], moved[1])                             # its EKF's new origin
+        assert core.counters["vehicle.origin_after_reboot"] == 1
+        assert vs2.origin == pytest.approx(first, abs=1e-9)
+        assert core.world_origin() == pytest.approx(first, abs=1e-9)
+    finally:
+        journal.close()
+
+
+def test_only_the_services_own_origin_request_acks_count_as_its_own(tmp_path):
+    core, journal = _core(tmp_path, vehicles=(1,))
+    try:
+        _send(core, 1, lambda m: m.heartbeat_encode(10, 3, 1 | 128, 4, 4))    # HOLD, armed
+        _send(core, 1, lambda m: m.local_position_ned_encode(1000, 0.0, 0.0, 0, 0, 0, 0))
+        # a ground station's request acked before the service asked: an ack like any other
+        _send(core, 1, lambda m: m.command_ack_encode(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_DENIED))
+        assert core.counters["vehicle.request_message_refused"] == 0
+        assert "refused command 512" in core.rejections[-1]["reason"]
+        _send(core, 1, lambda m: m.command_ack_encode(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED))
+        assert core.counters["vehicle.request_message_accepted"] == 0
+        core.tick(10.0 + 2 * core.config.command_retry)
+        asked = [m for _v, m in core.out.sent if m.get_type() == "COMMAND_LONG"
+                 and m.command == M.MAV_CMD_REQUEST_MESSAGE]
+        assert len(asked) == 1 and asked[0].param1 == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+        assert core.counters["command.request_origin"] == 1
+        n = len(core.rejections)
+        _send(core, 1, lambda m: m.command_ack_encode(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_DENIED))
+        assert core.counters["vehicle.request_message_refused"] == 1         # the answer to ours
+        assert len(core.rejections) == n + 1 and "GPS_GLOBAL_ORIGIN" in core.rejections[-1]["reason"]
+        _send(core, 1, lambda m: m.command_ack_encode(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_DENIED))
+        assert core.counters["vehicle.request_message_refused"] == 1         # answered already: not ours
+        assert "refused command 512" in core.rejections[-1]["reason"]
+    finally:
+        journal.close()
