@@ -210,6 +210,11 @@ class FoxgloveView:
         self._mcap = None
         self._lock = threading.Lock()
         self._subscribed: dict[str, int] = {}   # topic -> WebSocket clients subscribed
+        # the latest camera frame of each vehicle, waiting for the view's thread (never in the
+        # queue: frames cannot crowd out the estimates), and the vehicles whose frame it has been told of
+        self._frames: dict[int, tuple] = {}
+        self._frame_told: set[int] = set()
+        self.frames_skipped = 0   # frames replaced in their slot, or not forwarded: no sink on their channel
         self.port: int | None = None
         self.dropped = 0
         self._queue: queue.Queue = queue.Queue(maxsize=MAX_QUEUE)
@@ -328,8 +333,32 @@ class FoxgloveView:
         self._put(("truth", bytes(payload), time.time()))
 
     def camera(self, payload: bytes) -> None:
-        """A ``<prefix>/<vehicle>/camera`` sample (bridges.frames)."""
-        self._put(("camera", bytes(payload), time.time()))
+        """A ``<prefix>/<vehicle>/camera`` sample (bridges.frames): kept as its vehicle's latest
+        frame, replacing any the view's thread has not taken yet (memory: one frame a
+        vehicle), and the thread told of it (at most one queue item a vehicle) unless its
+        channel exists and no sink (a client subscribed to it, the recording) would take it."""
+        from robustloc.bridges.frames import split_frame  # OpenCV's module: only once a camera is seen
+
+        try:
+            meta, encoding, image = split_frame(bytes(payload))
+        except (RobustlocError, ValueError, KeyError, TypeError) as exc:
+            log.debug("foxglove view: camera input skipped: %s", exc)
+            return
+        v = meta.vehicle
+        ch = self._ch.get(vehicle_topic(v, "camera"))
+        with self._lock:
+            if v in self._frames:
+                self.frames_skipped += 1
+            self._frames[v] = (encoding, image, time.time())
+            if v in self._frame_told or (ch is not None and not ch.has_sinks()):
+                return
+            self._frame_told.add(v)
+        try:
+            self._queue.put_nowait(("camera", v, 0.0))
+        except queue.Full:
+            self.dropped += 1
+            with self._lock:
+                self._frame_told.discard(v)
 
     def log_line(self, level: str, text: str) -> None:
         """A line for the Log panel; ``level`` "info", "warning" or "error"."""
@@ -386,7 +415,7 @@ class FoxgloveView:
         elif kind == "truth":
             self._on_truth(json.loads(payload), wall)
         elif kind == "camera":
-            self._on_camera(payload, wall)
+            self._on_camera(payload)
         elif kind == "log":
             self._log(payload[0], payload[1], wall)
 
@@ -458,14 +487,22 @@ class FoxgloveView:
                 self._fix(v, "fix_true", xy[0], xy[1], wall)
                 self._dirty = True
 
-    def _on_camera(self, payload: bytes, wall: float) -> None:
-        from robustloc.bridges.frames import split_frame  # OpenCV's module: only once a camera is seen
-
+    def _on_camera(self, vehicle: int) -> None:
+        """The vehicle's latest frame, logged if its channel has a sink (made on the first
+        frame, so that a client can subscribe to it)."""
+        with self._lock:
+            self._frame_told.discard(vehicle)
+            frame = self._frames.pop(vehicle, None)
+        if frame is None:
+            return
+        encoding, image, wall = frame
+        ch = self._channel(vehicle_topic(vehicle, "camera"), "camera")
+        if not ch.has_sinks():
+            self.frames_skipped += 1
+            return
         m = self._fx.messages
-        meta, encoding, image = split_frame(payload)
-        self._channel(vehicle_topic(meta.vehicle, "camera"), "camera").log(
-            m.CompressedImage(timestamp=m.Timestamp.from_epoch_secs(wall), frame_id=f"vehicle-{meta.vehicle}/camera",
-                              data=bytes(image), format=encoding), log_time=_ns(wall))
+        ch.log(m.CompressedImage(timestamp=m.Timestamp.from_epoch_secs(wall), frame_id=f"vehicle-{vehicle}/camera",
+                                 data=bytes(image), format=encoding), log_time=_ns(wall))
 
     # -- the scene --------------------------------------------------------------------------
     def _scale(self) -> float:

@@ -334,6 +334,45 @@ def test_view_over_zenoh_forwards_camera_frames_and_health(tmp_path):
     assert any(line.startswith("service ok: mission completed") for line in logs), logs
 
 
+def test_camera_frames_never_crowd_out_the_estimates_and_keep_one_frame_a_vehicle(tmp_path):
+    """Frames far beyond the view's queue, from three vehicles, with the view's thread not
+    draining (a slow scene, no client): at most one frame a vehicle is held and one queue
+    item a vehicle; every estimate after them still finds room. Then, running, a client
+    subscribed to a camera channel gets that vehicle's latest frame."""
+    rng = np.random.default_rng(0)
+    image = render_frame(0.3, CAMERA, rng)
+    frames = {v: [encode_frame(image, FrameMeta(time=1.0 + k, vehicle=v, camera=CAMERA, seq=k)) for k in range(3)]
+              for v in (1, 2, 3)}
+    view = fx.FoxgloveView(0, name="robustloc view")
+    n_frames = 3 * fx.MAX_QUEUE
+    for k in range(n_frames):
+        view.camera(frames[1 + k % 3][k % 3])
+    assert view.dropped == 0 and view._queue.qsize() == 3
+    assert len(view._frames) == 3 and view.frames_skipped == n_frames - 3
+    estimate = Estimate(step=1, time=1.0, source=(1.0, 2.0), source_cov=((1.0, 0.0), (0.0, 1.0))).to_bytes()
+    for _ in range(fx.MAX_QUEUE - 3):
+        view.publish("estimate", estimate)
+    assert view.dropped == 0 and view._queue.qsize() == fx.MAX_QUEUE
+    client = None
+    try:
+        with view:
+            assert wait_until(lambda: view._queue.qsize() == 0 and not view._frames, 30), view._queue.qsize()
+            topic = fx.vehicle_topic(2, "camera")
+            client = WsClient(view.port)   # subscribes to the camera channels the first frames made
+            assert wait_until(lambda: view.has_subscriber(topic), 10), client.topics()
+
+            def received():
+                view.camera(frames[2][2])
+                return bool(client.messages[topic])
+            assert wait_until(received, 30, interval=0.05), (client.topics(), view.frames_skipped)
+            assert len(view._frames) <= 3
+    finally:
+        if client is not None:
+            client.close()
+    assert not client.errors, client.errors
+    assert client.latest(topic)["frame_id"] == "vehicle-2/camera"
+
+
 def test_bad_flags_are_one_line_errors():
     with pytest.raises(ConfigError, match="LAT,LON"):
         fx.parse_home("north")
