@@ -18,6 +18,7 @@ is acted on; headings come from the one decision rule, ``graphs.policy.next_head
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -102,6 +103,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.mission_reason = ""
         self.snapshot = None
         self.last_plan: dict[int, Plan] = {}
+        self._unshown: dict[int, Decision] = {}   # vehicle -> decision whose candidates its plan awaits
         self.timings: dict[str, float] = {}
         self.last_update_wall: float | None = None
         self.started_wall = clock()
@@ -179,6 +181,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if decisions and received is not None:
             self.timings["service_ms"] = 1e3 * (time.perf_counter() - received)
         if decisions:
+            decisions = [(vs, self._shown(p)) for vs, p in decisions]
             self.journal.defer([("plan", vs.vehicle, journaled_plan(p)) for vs, p in decisions])
         for i, why in refused:
             self.reject("estimator", f"refused journal #{seqs[i]}: {why}", publish=False)
@@ -261,17 +264,29 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         target = (cur[1] + r * math.cos(heading), cur[2] + r * math.sin(heading))
         step = sum(o.steps for o in self.vehicles.values())
         plan = Plan(vehicle=vs.vehicle, step=step, heading=heading, target=(target[0], target[1], 0.0),
-                    criterion=criterion, score=score if math.isfinite(score) else 0.0, time=cur[0],
-                    **shown_candidates(dec, self.config.plan_candidates))
+                    criterion=criterion, score=score if math.isfinite(score) else 0.0, time=cur[0])
         self.last_plan[vs.vehicle] = plan
+        if self.config.plan_candidates:
+            self._unshown[vs.vehicle] = dec   # its scored grid: :meth:`_shown`, once the target is sent
         vs.target, vs.heading, vs.phase, vs.resends = target, heading, Phase.MOVING, 0
+        return plan
+
+    def _shown(self, plan: Plan) -> Plan:
+        """``plan`` with the scored candidates a view draws (``plan_candidates``), attached
+        after its target was sent: building and encoding them is no part of the loop's
+        latency (the journal never keeps them, :func:`journaled_plan`)."""
+        dec = self._unshown.pop(plan.vehicle, None)
+        if dec is None:
+            return plan
+        plan = dataclasses.replace(plan, **shown_candidates(dec, self.config.plan_candidates))
+        self.last_plan[plan.vehicle] = plan
         return plan
 
     def _act(self, vs: VehicleState, plan: Plan, now: float) -> None:
         """Command the vehicle with a journaled plan, then publish it (the target first:
         it is what the loop latency is made of)."""
         self._send_target(vs, now)
-        self.out.publish("plan", plan.to_bytes())
+        self.out.publish("plan", self._shown(plan).to_bytes())
 
     def _plan_and_send(self, vs: VehicleState, now: float) -> None:
         if not self._can_plan(vs, now):

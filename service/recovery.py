@@ -191,7 +191,7 @@ class Recovery:
                 continue
             vs.telemetry.append(tuple(float(c) for c in sample))
             try:
-                plan = self._decide(vs)
+                plan = self._shown(self._decide(vs))   # no target is sent here
             finally:
                 vs.telemetry.clear()   # live telemetry only from the vehicle
             vs.plan_time = plan.time

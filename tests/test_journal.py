@@ -399,3 +399,28 @@ def test_one_writer_a_second_service_fails_at_start_and_a_sigkilled_one_releases
     finally:
         if first.poll() is None:
             first.kill()
+
+
+def test_a_views_candidates_are_built_after_the_target_is_sent(tmp_path, monkeypatch):
+    """With ``plan_candidates`` the scored grid goes on the published plan, but is thinned
+    and attached only once the target is on its way (no part of the loop's latency)."""
+    import robustloc.service.core as core_module
+
+    rig = OneRover(tmp_path / "j.db", plan_candidates=12)
+    real = core_module.shown_candidates
+    monkeypatch.setattr(core_module, "shown_candidates", lambda dec, n: rig.out.order.append("shown") or real(dec, n))
+    plans: list[Plan] = []
+    publish = rig.out.publish
+    rig.out.publish = lambda topic, payload: (plans.append(Plan.from_bytes(payload)) if topic == "plan" else None,
+                                              publish(topic, payload))
+    try:
+        for _ in range(12):
+            rig.step()
+    finally:
+        rig.journal.close()
+    order = rig.out.order
+    shown = [i for i, o in enumerate(order) if o == "shown"]
+    assert len(shown) == len(plans) == 12 and sum(len(p.candidates or ()) == 12 for p in plans) >= 6, plans
+    for i in shown:   # the target of that plan went out just before it
+        sends = [j for j, o in enumerate(order[:i]) if o == "send SET_POSITION_TARGET_LOCAL_NED"]
+        assert sends and order.index("plan", sends[-1]) > i, order
