@@ -44,7 +44,7 @@ ESTIMATORS = ("graph", "implicit")
 #: (``python benchmarks/planner.py``)
 MAX_CANDIDATES = 36_000
 #: candidates a plan may carry for a view (``plan_candidates``): one a degree. They are
-#: built, encoded and published with every plan, on the path to its target; their cost
+#: built, encoded and published with every plan (after its target is sent); their cost
 #: grows with N (``python benchmarks/plan_message.py``, docs/performance.md)
 MAX_SHOWN_CANDIDATES = 360
 PLAN_BUDGET = 144_000
