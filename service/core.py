@@ -18,6 +18,7 @@ is acted on; headings come from the one decision rule, ``graphs.policy.next_head
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -37,7 +38,7 @@ from robustloc.service.heap import TRIM_EVERY, trim_heap
 from robustloc.service.history import spill_beside
 from robustloc.service.intake import BearingIntake
 from robustloc.service.journal import Journal
-from robustloc.service.recovery import Recovery, apply_event, estimator_config
+from robustloc.service.recovery import Recovery, apply_event, estimator_config, journaled_plan
 from robustloc.service.vehicles import Control, Link, M, Mission, Phase, VehicleControl, VehicleState
 
 log = logging.getLogger(__name__)
@@ -77,15 +78,6 @@ def shown_candidates(dec: Decision, n: int) -> dict[str, tuple]:
             "candidate_scores": tuple(float(v) if math.isfinite(v) else None for v in scores.tolist())}
 
 
-def journaled_plan(plan: Plan) -> dict[str, Any]:
-    """What the journal keeps of a plan: all but the scored candidates (a view's, not the
-    mission's: they would multiply the journal's size)."""
-    d = plan.to_dict()
-    d.pop("candidates", None)
-    d.pop("candidate_scores", None)
-    return d
-
-
 class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
     """Single-threaded service logic (see module docstring)."""
 
@@ -101,6 +93,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.est = make_estimator(config.estimator, estimator_config(config), self.history)
         self._rule_rng = np.random.default_rng()   # the random baseline's draws only
         self.vehicles = {v: VehicleState(v) for v in config.vehicles}
+        #: the world frame's geodetic origin: the first accepted EKF origin, and which vehicle sent it
+        self.world_frame_origin: tuple[float, float, float] | None = None
+        self.world_origin_from: int | None = None
         self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
         self.counters: Counter = Counter()
         self.rejections: deque = deque(maxlen=MAX_REJECTIONS)
@@ -108,6 +103,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.mission_reason = ""
         self.snapshot = None
         self.last_plan: dict[int, Plan] = {}
+        self._unshown: dict[int, Decision] = {}   # vehicle -> decision whose candidates its plan awaits
         self.timings: dict[str, float] = {}
         self.last_update_wall: float | None = None
         self.started_wall = clock()
@@ -185,6 +181,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if decisions and received is not None:
             self.timings["service_ms"] = 1e3 * (time.perf_counter() - received)
         if decisions:
+            decisions = [(vs, self._shown(p)) for vs, p in decisions]
             self.journal.defer([("plan", vs.vehicle, journaled_plan(p)) for vs, p in decisions])
         for i, why in refused:
             self.reject("estimator", f"refused journal #{seqs[i]}: {why}", publish=False)
@@ -267,17 +264,29 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         target = (cur[1] + r * math.cos(heading), cur[2] + r * math.sin(heading))
         step = sum(o.steps for o in self.vehicles.values())
         plan = Plan(vehicle=vs.vehicle, step=step, heading=heading, target=(target[0], target[1], 0.0),
-                    criterion=criterion, score=score if math.isfinite(score) else 0.0, time=cur[0],
-                    **shown_candidates(dec, self.config.plan_candidates))
+                    criterion=criterion, score=score if math.isfinite(score) else 0.0, time=cur[0])
         self.last_plan[vs.vehicle] = plan
+        if self.config.plan_candidates:
+            self._unshown[vs.vehicle] = dec   # its scored grid: :meth:`_shown`, once the target is sent
         vs.target, vs.heading, vs.phase, vs.resends = target, heading, Phase.MOVING, 0
+        return plan
+
+    def _shown(self, plan: Plan) -> Plan:
+        """``plan`` with the scored candidates a view draws (``plan_candidates``), attached
+        after its target was sent: building and encoding them is no part of the loop's
+        latency (the journal never keeps them, :func:`journaled_plan`)."""
+        dec = self._unshown.pop(plan.vehicle, None)
+        if dec is None:
+            return plan
+        plan = dataclasses.replace(plan, **shown_candidates(dec, self.config.plan_candidates))
+        self.last_plan[plan.vehicle] = plan
         return plan
 
     def _act(self, vs: VehicleState, plan: Plan, now: float) -> None:
         """Command the vehicle with a journaled plan, then publish it (the target first:
         it is what the loop latency is made of)."""
         self._send_target(vs, now)
-        self.out.publish("plan", plan.to_bytes())
+        self.out.publish("plan", self._shown(plan).to_bytes())
 
     def _plan_and_send(self, vs: VehicleState, now: float) -> None:
         if not self._can_plan(vs, now):
@@ -323,10 +332,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.out.publish("estimate", est.to_bytes())
 
     def world_origin(self) -> tuple[float, float, float] | None:
-        """The geodetic point (lat deg, lon deg, alt m) of the world frame's (0, 0): the EKF
-        origin of the first configured vehicle that sent one (the vehicles share one local
-        frame), None before any has."""
-        return next((vs.origin for vs in self.vehicles.values() if vs.origin is not None), None)
+        """The geodetic point (lat deg, lon deg, alt m) of the world frame's (0, 0): the
+        first EKF origin a vehicle sent, kept (the vehicles share one local frame, and it
+        does not move), None before any has (:meth:`_on_origin`)."""
+        return self.world_frame_origin
 
     def tick(self, now: float) -> None:
         """Periodic work: heartbeat loss, command retries, arrival and bearing timeouts, the
