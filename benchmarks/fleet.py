@@ -37,13 +37,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ingest import free_port
+from ingest import free_port, vehicle_links
 
 from robustloc.bridges import keys
-from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing, Estimate
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.graphs.models import azimuth, wrap_angle
@@ -61,60 +59,41 @@ def vehicles_process(endpoint: str, n: int, seconds: float, rate: float) -> None
     b = open_session(ZenohSettings(connect=(endpoint,)))
     vehicles = list(range(1, n + 1))
     pos = {v: [0.2 * (v - 1), -0.5] for v in vehicles}
-    links = {v: MavlinkLink(b, v, side="vehicle", source_system=v, source_component=1, recv_queue=False)
-             for v in vehicles}
-    for v, link in links.items():
-        def on_msg(msg, v=v):
-            if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-                pos[v] = [float(msg.x), float(msg.y)]
-        link.add_callback(on_msg)
-    pubs = {v: b.declare_publisher(keys.bearing("robustloc", v), congestion_control=zenoh.CongestionControl.BLOCK,
-                                   reliability=zenoh.Reliability.RELIABLE) for v in vehicles}
-    stop = threading.Event()
-
-    def heartbeats():
-        while not stop.is_set():
-            for link in links.values():
-                link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))   # rover, ardupilot, GUIDED, armed
-            stop.wait(0.5)
-
-    hb = threading.Thread(target=heartbeats, daemon=True)
-    hb.start()
-    rng = np.random.default_rng(11)
-    boot = time.monotonic() - 1.0
-    for v, link in links.items():
-        link.send(link.mav.local_position_ned_encode(1000, *pos[v], 0, 0, 0, 0))
-    if sys.stdin.readline().strip() != "go":
-        return
-    published = []
-    period = 1.0 / (rate * n)   # the vehicles take turns, evenly spread
-    t0 = time.monotonic()
-    k = 0
-    while True:
-        due = t0 + k * period
-        if due - t0 >= seconds:
-            break
-        wait = due - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
-        v = vehicles[k % n]
-        k += 1
-        t_ms = int(1000 * (time.monotonic() - boot))
-        x, y = pos[v]
-        links[v].send(links[v].mav.local_position_ned_encode(t_ms, x, y, 0, 0, 0, 0))
-        m = wrap_angle(azimuth(SOURCE, [x, y]) + rng.uniform(-BOUND, BOUND))
-        payload = Bearing(vehicle=v, time=t_ms / 1000.0, azimuth=m, frame="world", sigma=BOUND / math.sqrt(3),
-                          seq=k).to_bytes()
-        published.append((v, k, time.time()))
-        pubs[v].put(payload)
-    print(json.dumps({"published": published}), flush=True)
-    sys.stdin.read()   # until the service has drained and closes our stdin
-    stop.set()
-    hb.join(2)
-    for link in links.values():
-        link.close()
-    for p in pubs.values():
-        p.undeclare()
+    with vehicle_links(b, vehicles, recv_queue=False) as (links, pubs):
+        for v, link in links.items():
+            def on_msg(msg, v=v):
+                if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                    pos[v] = [float(msg.x), float(msg.y)]
+            link.add_callback(on_msg)
+        rng = np.random.default_rng(11)
+        boot = time.monotonic() - 1.0
+        for v, link in links.items():
+            link.send(link.mav.local_position_ned_encode(1000, *pos[v], 0, 0, 0, 0))
+        if sys.stdin.readline().strip() != "go":
+            return
+        published = []
+        period = 1.0 / (rate * n)   # the vehicles take turns, evenly spread
+        t0 = time.monotonic()
+        k = 0
+        while True:
+            due = t0 + k * period
+            if due - t0 >= seconds:
+                break
+            wait = due - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            v = vehicles[k % n]
+            k += 1
+            t_ms = int(1000 * (time.monotonic() - boot))
+            x, y = pos[v]
+            links[v].send(links[v].mav.local_position_ned_encode(t_ms, x, y, 0, 0, 0, 0))
+            m = wrap_angle(azimuth(SOURCE, [x, y]) + rng.uniform(-BOUND, BOUND))
+            payload = Bearing(vehicle=v, time=t_ms / 1000.0, azimuth=m, frame="world", sigma=BOUND / math.sqrt(3),
+                              seq=k).to_bytes()
+            published.append((v, k, time.time()))
+            pubs[v].put(payload)
+        print(json.dumps({"published": published}), flush=True)
+        sys.stdin.read()   # until the service has drained and closes our stdin
     b.close()
 
 

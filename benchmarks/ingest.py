@@ -21,6 +21,7 @@ of the journal's writer process, which is the service's too), and, last, one JSO
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import math
@@ -70,55 +71,67 @@ def settled_rss_mb() -> float:
     return rss_mb()
 
 
+@contextlib.contextmanager
+def vehicle_links(b: zenoh.Session, vehicles, **link_options):
+    """Each vehicle's MAVLink link (vehicle side) and bearing publisher on session ``b``, as
+    dicts by vehicle, heartbeating (rover, ArduPilot, GUIDED, armed) every 0.5 s until the
+    block ends; then the heartbeats stop and the links and publishers close."""
+    links = {v: MavlinkLink(b, v, side="vehicle", source_system=v, source_component=1, **link_options)
+             for v in vehicles}
+    pubs = {v: b.declare_publisher(keys.bearing("robustloc", v), congestion_control=zenoh.CongestionControl.BLOCK,
+                                   reliability=zenoh.Reliability.RELIABLE) for v in vehicles}
+    stop = threading.Event()
+
+    def heartbeats():
+        while not stop.is_set():
+            for link in links.values():
+                link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
+            stop.wait(0.5)
+
+    hb = threading.Thread(target=heartbeats, daemon=True)
+    hb.start()
+    try:
+        yield links, pubs
+    finally:
+        stop.set()
+        hb.join(2)
+        for link in links.values():
+            link.close()
+        for p in pubs.values():
+            p.undeclare()
+
+
 def vehicles_process(endpoint: str, vehicles: tuple[int, ...], seconds: float, rate: float) -> None:
     """The vehicles, in their own process (so the service's RSS is the service's alone):
     heartbeats, two positions, then, on "go" from stdin, bearings for ``seconds``; prints
     one JSON line (published count, this process's RSS growth) and keeps the heartbeat
     going until stdin closes."""
     b = open_session(ZenohSettings(connect=(endpoint,)))
-    links = [MavlinkLink(b, v, side="vehicle", source_system=v, source_component=1) for v in vehicles]
-    pubs = [b.declare_publisher(keys.bearing("robustloc", v), congestion_control=zenoh.CongestionControl.BLOCK,
-                                reliability=zenoh.Reliability.RELIABLE) for v in vehicles]
-    stop = threading.Event()
-
-    def heartbeats():
-        while not stop.is_set():
-            for link in links:
-                link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
-            stop.wait(0.5)
-
-    hb = threading.Thread(target=heartbeats, daemon=True)
-    hb.start()
-    for i, link in enumerate(links):
-        # standing still: positions at t = 1 s and t = 2 s; bearings are stamped in between
-        # (1 s + 1 us per bearing), so each one already has its pose
-        link.send(link.mav.local_position_ned_encode(1000, 0.1 * i, -0.5, 0, 0, 0, 0))
-        link.send(link.mav.local_position_ned_encode(2000, 0.1 * i, -0.5, 0, 0, 0, 0))
-    if sys.stdin.readline().strip() != "go":
-        return
-    rss0 = settled_rss_mb()
-    published, seq = 0, 0
-    t0 = time.perf_counter()
-    end = t0 + seconds
-    while time.perf_counter() < end:
-        seq += 1
-        if rate > 0:
-            lag = t0 + seq / rate - time.perf_counter()
-            if lag > 0:
-                time.sleep(lag)
-        for v, pub in zip(vehicles, pubs):
-            pub.put(Bearing(vehicle=v, time=1.0 + 1e-6 * seq, azimuth=1.0 + 1e-6 * seq, frame="world",
-                            sigma=SIGMA, seq=seq).to_bytes())
-            published += 1
-    t_pub = time.perf_counter() - t0
-    print(json.dumps({"published": published, "seconds": t_pub, "rss_growth_mb": rss_mb() - rss0}), flush=True)
-    sys.stdin.read()   # until the service has drained and closes our stdin
-    stop.set()
-    hb.join(2)
-    for link in links:
-        link.close()
-    for p in pubs:
-        p.undeclare()
+    with vehicle_links(b, vehicles) as (links, pubs):
+        for i, link in enumerate(links.values()):
+            # standing still: positions at t = 1 s and t = 2 s; bearings are stamped in between
+            # (1 s + 1 us per bearing), so each one already has its pose
+            link.send(link.mav.local_position_ned_encode(1000, 0.1 * i, -0.5, 0, 0, 0, 0))
+            link.send(link.mav.local_position_ned_encode(2000, 0.1 * i, -0.5, 0, 0, 0, 0))
+        if sys.stdin.readline().strip() != "go":
+            return
+        rss0 = settled_rss_mb()
+        published, seq = 0, 0
+        t0 = time.perf_counter()
+        end = t0 + seconds
+        while time.perf_counter() < end:
+            seq += 1
+            if rate > 0:
+                lag = t0 + seq / rate - time.perf_counter()
+                if lag > 0:
+                    time.sleep(lag)
+            for v, pub in pubs.items():
+                pub.put(Bearing(vehicle=v, time=1.0 + 1e-6 * seq, azimuth=1.0 + 1e-6 * seq, frame="world",
+                                sigma=SIGMA, seq=seq).to_bytes())
+                published += 1
+        t_pub = time.perf_counter() - t0
+        print(json.dumps({"published": published, "seconds": t_pub, "rss_growth_mb": rss_mb() - rss0}), flush=True)
+        sys.stdin.read()   # until the service has drained and closes our stdin
     b.close()
 
 
