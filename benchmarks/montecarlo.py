@@ -8,8 +8,10 @@ For each strategy, times ``--runs`` runs of ``robustloc compare``'s simulation
 process (1 core), then the same runs on a pool of two spawned workers started once
 (2 cores; pool start-up is not counted). Prints a table and, as the last line, one JSON
 object ``{"runs_per_s_1": {...}, "runs_per_s_2": {...}, "total_runs_per_s_1", "total_runs_per_s_2",
-"speedup_2_vs_1", "full_default_estimate_s"}`` where the estimate is the wall time of the
-full default comparison (all strategies, 200 runs) at the measured two-core rate.
+"speedup_2_vs_1", "full_default_estimate_s", "plan_kernel"}`` where the estimate is the wall
+time of the full default comparison (all strategies, 200 runs) at the measured two-core
+rate, and ``plan_kernel`` whether the planner's compiled kernel was loaded (without it the
+same plans cost several times more: rebuild it with ``pip install -e .``).
 Then (unless ``--no-full``) it *runs* the full default comparison, ``robustloc compare
 --scenario paper-2016 --runs 200 --steps 120 --jobs <CPUs>`` with its figures, into
 ``--full-out`` (default a temp folder), and adds ``full_default_s`` (its measured wall
@@ -32,6 +34,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from robustloc.graphs import planner
 from robustloc.sim.compare import compare
 from robustloc.sim.compare_run import RunSpec, simulate_run
 from robustloc.sim.scenarios import load_scenario
@@ -68,7 +71,8 @@ def main() -> None:
     tot2 = len(STRATEGIES) / sum(1.0 / v for v in two.values())
     print(f"machine: {platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, "
           f"load avg {os.getloadavg()[0]:.2f} (shared)")
-    print(f"{args.scenario}, {args.estimator} estimator, {args.runs} runs x {args.steps} steps per strategy")
+    print(f"{args.scenario}, {args.estimator} estimator, {args.runs} runs x {args.steps} steps per strategy; "
+          f"planner kernel {'compiled' if planner.kernel_loaded() else 'MISSING (numpy path, pip install -e .)'}")
     print(f"{'strategy':<22}{'runs/s 1 core':>15}{'runs/s 2 cores':>16}{'ratio':>8}")
     for name in STRATEGIES:
         print(f"{name:<22}{one[name]:>15.2f}{two[name]:>16.2f}{two[name] / one[name]:>8.2f}")
@@ -85,7 +89,8 @@ def main() -> None:
                       "runs_per_s_2": {k: round(v, 3) for k, v in two.items()},
                       "total_runs_per_s_1": round(tot1, 3), "total_runs_per_s_2": round(tot2, 3),
                       "speedup_2_vs_1": round(tot2 / tot1, 3), "full_default_estimate_s": round(full, 1),
-                      "estimator": args.estimator, "steps": args.steps, "runs": args.runs}))
+                      "estimator": args.estimator, "steps": args.steps, "runs": args.runs,
+                      "plan_kernel": planner.kernel_loaded()}))
 
 
 def full_default(out: str | None) -> dict:

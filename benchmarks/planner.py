@@ -44,6 +44,7 @@ import time
 import numpy as np
 
 from robustloc.errors import ObservabilityError
+from robustloc.graphs import planner
 from robustloc.graphs.criteria import NAMES, Criterion, pseudo_linear_estimate
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import azimuth, azimuth_gradient, motion_step, wrap_angle
@@ -296,7 +297,8 @@ def main() -> int:
                       "same_choice": bool(same), "candidates": 360, "steps": state.n_bearings,
                       "fast_us_by_family": {k: round(v, 1) for k, v in fast_us.items()},
                       "reference_us_by_family": {k: round(v, 0) for k, v in ref_us.items()},
-                      "plan_us_by_rule": {k: round(v, 0) for k, v in plan_us.items()}}))
+                      "plan_us_by_rule": {k: round(v, 0) for k, v in plan_us.items()},
+                      "plan_kernel": planner.kernel_loaded()}))
     return 0
 
 

@@ -405,6 +405,14 @@ try:   # built by pip from graphs/_plankernel.c; without it the numpy path above
 except ImportError:  # pragma: no cover - a source tree not installed with pip
     _kernel = None
 
+
+def kernel_loaded() -> bool:
+    """Whether the compiled kernel (graphs/_plankernel.c, built by pip) plans; without it
+    the numpy path makes the same decisions, several times slower (an expected-family
+    comparison run about 3x)."""
+    return _kernel is not None
+
+
 _FAMILY_CODES = {family: i for i, family in enumerate(FAMILIES)}
 _NAME_CODES = {name: i for i, name in enumerate(NAMES)}
 

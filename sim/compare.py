@@ -37,6 +37,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from robustloc.errors import ConfigError
+from robustloc.graphs.planner import kernel_loaded
 from robustloc.sim.compare_run import COLUMNS, RunResult, RunSpec, simulate_run
 from robustloc.sim.plots import write_figures
 from robustloc.sim.report import REFERENCE, arrays, markdown, seeds_markdown, summarise
@@ -258,6 +259,9 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
+    if not kernel_loaded():
+        print("warning: the planner's compiled kernel is not built (pip install -e . builds it): "
+              "the same decisions, several times slower", file=sys.stderr)
     if args.grid is not None:
         from robustloc.sim.grid import compare_grid
 

@@ -28,6 +28,7 @@ import platform
 
 import numpy as np
 
+from robustloc.graphs.planner import kernel_loaded
 from robustloc.sim.compare_run import COLUMNS, RunResult
 from robustloc.sim.stats import bootstrap_ci, holm, paired_comparison, steps_to_accuracy, verdict
 from robustloc.sim.strategies import family
@@ -163,6 +164,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         "wall_seconds": round(wall_seconds, 3),
         "cpu_seconds": round(sum(r.cpu_seconds for r in results), 3),
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
+        "plan_kernel": kernel_loaded(),
         "load_average_1min_at_end": round(os.getloadavg()[0], 2),
         "strategies": per,
     }

@@ -63,6 +63,20 @@ def test_summary_json_has_the_documented_keys(small_run):
         assert lo <= entry["median_error"][cps[-1]] <= hi
     assert summary["wall_seconds"] > 0
     assert "best_30_percent_lower" in summary["claims"]
+    assert summary["plan_kernel"] is True   # installed by pip: the compiled planner ran
+
+
+def test_compare_warns_when_the_planner_kernel_is_missing(tmp_path, monkeypatch, capsys):
+    """A source tree not installed with pip plans on the numpy path: the same decisions,
+    several times slower; the comparison says so on stderr and in summary.json."""
+    from robustloc.graphs import planner
+
+    monkeypatch.setattr(planner, "_kernel", None)
+    assert cli_main(["compare", "--runs", "1", "--steps", "4", "--strategies", "posterior-d", "--no-figures",
+                     "--quiet", "--out", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "kernel is not built" in err and len(err.strip().splitlines()) == 1
+    assert json.loads((tmp_path / "summary.json").read_text())["plan_kernel"] is False
 
 
 def test_checkpoints_default_are_paper_steps():
