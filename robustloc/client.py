@@ -52,7 +52,7 @@ def register(sub: Any) -> None:
     c.add_argument("action", choices=("get", "set"))
     c.add_argument("changes", nargs="*", metavar="KEY=VALUE", help="for set: values in JSON (strings may be bare)")
     m = what.add_parser("mission", help="start, pause, resume, stop or status")
-    m.add_argument("command", choices=MISSION_COMMANDS)
+    m.add_argument("mission_command", choices=MISSION_COMMANDS)   # not "command": the CLI's own
     m.add_argument("--vehicle", type=int, help="with resume: hand this vehicle back from its operator")
     p.set_defaults(func=run)
 
@@ -123,11 +123,11 @@ def run(args: argparse.Namespace) -> int:
                             "config change")
             _print(reply.get("config", reply))
         elif cmd == "mission":
-            payload = {"command": args.command}
+            payload = {"command": args.mission_command}
             if args.vehicle is not None:
                 payload["vehicle"] = args.vehicle
             reply = _answer(query(session, keys.service_queryable(prefix, "mission"), payload, args.timeout, where),
-                            f"mission {args.command}")
+                            f"mission {args.mission_command}")
             _print(reply["mission"])
         elif cmd == "watch":
             return watch(session, prefix, args.count)

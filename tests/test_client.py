@@ -32,6 +32,7 @@ def test_client_reads_and_commands_the_service(tmp_path, capsys):
             assert code == 0 and status["mission"]["state"] == "idle" and "status" in status["health"]
             code, _, err = client(capsys, ep, "mission", "pause")
             assert code == 1 and err.count("\n") == 1 and "cannot pause a idle mission" in err
+            assert err.startswith("robustloc client: error: "), err   # the command's name, not the verb's
             code, (cfg,), _ = client(capsys, ep, "config", "set", "candidates=90", "criterion=uncertainty-d")
             assert code == 0 and cfg["candidates"] == 90 and cfg["criterion"] == "uncertainty-d"
             code, _, err = client(capsys, ep, "config", "set", "candidates=-1")
@@ -57,6 +58,9 @@ def test_client_without_a_service_says_where_it_looked(capsys):
     assert main(["client", "--zenoh-connect", ep, "--timeout", "0.5", "status"]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no reply on robustloc/service/health" in err and ep in err
+    assert main(["client", "--zenoh-connect", ep, "--timeout", "0.5", "mission", "pause"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("robustloc client: error: no reply on robustloc/service/mission"), err
 
 
 def test_parse_changes():
