@@ -40,6 +40,7 @@ from robustloc.errors import ConfigError
 from robustloc.sim.compare_run import COLUMNS, RunResult, RunSpec, simulate_run
 from robustloc.sim.plots import write_figures
 from robustloc.sim.report import REFERENCE, arrays, markdown, seeds_markdown, summarise
+from robustloc.sim.oracle import ORACLES
 from robustloc.sim.scenarios import PRESETS, Scenario, load_scenario
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
@@ -230,15 +231,16 @@ def register(subparsers) -> None:
         "compare", help="Monte Carlo comparison of design criteria (paper Fig. 1)",
         description=("Monte Carlo comparison of the decision rules on one scenario (Massein et al. 2016, "
                      "§3.3, Fig. 1): every strategy drives the same simulated noise in run i, and each is "
-                     "compared run by run with a baseline (paired error ratio with a bootstrap 95 %% CI, "
+                     "compared run by run with a baseline (paired error ratio with a bootstrap 95 % CI, "
                      "win rate, Wilcoxon signed-rank test with Holm's adjustment across strategies). "
                      "Writes runs.csv, summary.json, summary.md and the figures to --out."))
     p.add_argument("--scenario", default="paper-2016", help=f"preset ({', '.join(PRESETS)}) or a .toml file")
     p.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per strategy (default 200)")
     p.add_argument("--steps", type=int, default=None, help="steps per run (default: the scenario's, 120)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
-    p.add_argument("--out", default="out/compare", help="output directory")
-    p.add_argument("--strategies", default=None, help=f"comma-separated subset of: {', '.join(STRATEGIES)}")
+    p.add_argument("--out", default="out/compare", help="output directory (default out/compare)")
+    p.add_argument("--strategies", default=None, help=f"comma-separated subset of: {', '.join(STRATEGIES)} (default: all of "
+                        f"these), and the compare-only {', '.join(ORACLES)} (know the true source)")
     p.add_argument("--estimator", default="graph", help="graph (GTSAM iSAM2, default) or implicit (pseudo-linear)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--grid", default=None, metavar="FILE",
@@ -286,7 +288,8 @@ def run(args) -> int:
         if c:
             ci = ", ".join("–" if v is None else f"{v:.3f}" for v in c["median_ratio_ci"])
             print(f"best uncertainty-aware rule: {c['best']}, paired median error ratio to {REFERENCE} "
-                  f"{c['median_ratio']:.3f} [95 % CI {ci}], {c['divergent_runs']} divergent: {c['result']}")
+                  f"{c['median_ratio']:.3f} [95 % CI {ci}], {c['divergent_runs']} divergent; "
+                  f"at least 30 % lower (CI upper end <= 0.70, no divergent run): {c['result']}")
     return 0
 
 

@@ -275,6 +275,18 @@ def test_compare_help_speaks_of_the_science(capsys):
     text = capsys.readouterr().out.lower()
     assert "paired" in text and "wilcoxon" in text and "--baseline" in text
     assert "issue" not in text and "goal" not in text
+    assert "%%" not in text and "oracle-d" in text and "oracle-final-d" in text   # every name --strategies takes
+
+
+def test_compare_console_line_names_the_claim_it_judges(tmp_path, capsys):
+    # the one-line verdict is the summary's "at least 30 % lower" claim, not the paired test's
+    out = tmp_path / "c"
+    assert cli_main(["compare", "--runs", "2", "--steps", "8", "--strategies", "identification-d,posterior-d",
+                     "--no-figures", "--out", str(out)]) == 0
+    line = capsys.readouterr().out.splitlines()[-1]
+    claim = json.loads((out / "summary.json").read_text())["claims"]["best_30_percent_lower"]
+    assert line.startswith("best uncertainty-aware rule: posterior-d")
+    assert line.endswith(f"; at least 30 % lower (CI upper end <= 0.70, no divergent run): {claim['result']}")
 
 
 def test_seeds_side_by_side(tmp_path, capsys):
