@@ -1,7 +1,7 @@
 """A minimal bearing sensor for robustloc: Unix-stamped bearings on ``<prefix>/<vehicle>/bearing``.
 
     python examples/bearing_publisher.py --connect tcp/192.168.1.10:7447 --vehicle 1 [--frame body]
-    python examples/bearing_publisher.py --connect tcp/127.0.0.1:7447 --from-sim-truth   # against robustloc sim
+    python examples/bearing_publisher.py --connect tcp/127.0.0.1:7447 --from-sim-truth   # against robustloc sim --no-goniometer
 
 A real sensor replaces :func:`read_sensor` (one azimuth, rad, from +x = north toward +y =
 east in ``world`` frame, or from the vehicle's heading in ``body`` frame). Each bearing is
@@ -11,7 +11,8 @@ synchronised with the autopilot's GPS time (NTP or PPS), to a few ms.
 
 Two stand-ins for a sensor, for trying the chain end to end:
 
-- ``--from-sim-truth`` against ``robustloc sim`` on Zenoh: on each pose the simulator reports
+- ``--from-sim-truth`` against ``robustloc sim --no-goniometer`` on Zenoh (the flag keeps the
+  SITL's own goniometer quiet, so this is the only sensor): on each pose the simulator reports
   on ``<prefix>/sim/truth`` (armed, arrival) it measures the true bearing with Gaussian noise
   of ``--sigma`` and publishes it at once (the rover stands still there);
 - ``--beacon X,Y``: a beacon at a surveyed point (m, LOCAL_NED): each time the vehicle comes

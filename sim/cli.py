@@ -46,6 +46,9 @@ def register(subparsers: Any) -> None:
     clock.add_argument("--realtime", dest="lockstep", action="store_false", help="simulated time = wall clock")
     p.add_argument("--seed", type=int, default=None, help="noise seed (default: random, logged)")
     p.add_argument("--camera", action="store_true", help="also publish rendered camera frames on <prefix>/<vehicle>/camera")
+    p.add_argument("--no-goniometer", dest="goniometer", action="store_false",
+                   help="publish no goniometer bearings: another sensor gives them (robustloc bridge vision with "
+                        "--camera, or examples/bearing_publisher.py --from-sim-truth)")
     p.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE",
                    help="parameter default, e.g. FS_GCS_ENABLE=1 (repeatable)")
     p.add_argument("--prefix", default="robustloc", help="Zenoh key prefix (default robustloc)")
@@ -76,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
                           f"got {args.vehicle}")
     config = SitlConfig(vehicle=args.vehicle, seed=args.seed, lockstep=args.lockstep, tick_us=LOCKSTEP_TICK_US,
                         udp=tuple(args.udp), prefix=args.prefix, camera=args.camera, params=tuple(args.param),
-                        bearing_key=args.bearing_key)
+                        bearing_key=args.bearing_key, goniometer=args.goniometer)
     stop = threading.Event()
     with contextlib.ExitStack() as stack:
         session, where = None, "no zenoh"

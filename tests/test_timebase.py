@@ -58,6 +58,34 @@ def test_an_external_unix_stamped_sensor_completes_a_mission(tmp_path):
     assert [b["pose_index"] for b in bearings] == list(range(steps + 1))
 
 
+@pytest.mark.slow
+def test_the_example_sensor_against_robustloc_sim_is_the_only_sensor(tmp_path):
+    """As the example's docstring runs it: `robustloc sim --no-goniometer` (a process) and
+    `bearing_publisher.py --from-sim-truth`: every bearing journaled is the example's, one a look."""
+    steps = 4
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=steps, candidates=72, journal=str(tmp_path / "j.db"))
+    sim = subprocess.Popen([sys.executable, "-m", "robustloc", "sim", "--no-goniometer", "--realtime", "--seed", "5",
+                            "--zenoh-connect", pair.endpoint], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    sensor = subprocess.Popen([sys.executable, str(EXAMPLE), "--connect", pair.endpoint, "--from-sim-truth",
+                               "--sigma", str(PAPER.bearing_std), "--count", str(steps + 1)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        with Service(config, session=pair.a) as svc:
+            assert svc.wait(timeout=90), "mission did not complete"
+        assert sensor.wait(timeout=20) == 0
+    finally:
+        for p in (sensor, sim):
+            if p.poll() is None:
+                p.terminate()
+                p.wait(timeout=20)
+        pair.b.close()
+        pair.a.close()
+    with Journal(config.journal) as j:
+        sensors = [e.payload["sensor"] for e in j.events(("bearing",))]
+    assert sensors == ["example"] * (steps + 1)
+
+
 def _bearing(t: float, clock: str = "boot") -> bytes:
     return Bearing(vehicle=1, time=t, azimuth=1.0, frame="world", sigma=0.1, clock=clock).to_bytes()
 
