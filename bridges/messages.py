@@ -227,8 +227,10 @@ class Bearing(_Message):
 class Estimate(_Message):
     """The service's estimate after one step.
 
-    step: mission step (0-based). time: s. source: (x, y) m, world frame, or None while
-    not observable. source_cov: 2x2 marginal covariance of the source, m^2, or None.
+    step: the estimator's update count (1 after the first update). time: s. source: (x, y)
+    m, world frame, or None before any estimate exists; while not observable, the provisional
+    estimate the planner uses (reason says why). source_cov: 2x2 covariance of the source,
+    m^2, or None where none is defined.
     poses: {vehicle: (x m, y m, theta rad)} world frame. criterion / criterion_value: name
     and value of the design criterion at this step (value None if not computed).
     observable: source constrained by the measurements; reason: why not (or "").
@@ -320,8 +322,9 @@ class Plan(_Message):
     """The planner's choice for one vehicle at one step.
 
     heading: rad, world frame, wrapped. target: (north, east, down) m in MAV_FRAME_LOCAL_NED,
-    the position sent as SET_POSITION_TARGET_LOCAL_NED. criterion: name; score: its value
-    for the chosen heading. time: s. candidates / candidate_scores (optional, only when the
+    the position sent as SET_POSITION_TARGET_LOCAL_NED. step: the vehicle's step this move
+    starts, 0-based. criterion: the criterion that scored the heading (posterior-d for a
+    lookahead-d rule), or the fallback's name; score: its value for the chosen heading. time: s. candidates / candidate_scores (optional, only when the
     service is configured to carry them: ``plan_candidates``): headings of the planner's
     grid, rad, world frame, and the criterion's value at each before the guard (null where
     undefined); the chosen heading may lie between them (the planner refines).
