@@ -91,6 +91,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=120)
     args = ap.parse_args(argv)
+    if args.steps < 80 or args.runs < 1:
+        ap.error(f"--steps must be at least 80 (the checkpoints are steps 40, 80 and the last) and --runs at "
+                 f"least 1, got --steps {args.steps} --runs {args.runs}")
     for reading in READINGS:
         for rule in RULES:
             e = np.array([run(reading, rule, args.seed * 100_000 + i, args.steps) for i in range(args.runs)])
