@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
                 previous[sig] = signal.signal(sig, lambda *_: stop.set())
         try:
             with vehicle:
-                print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}) running, prefix {args.prefix}; "
+                print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}) running, seed "
+                      f"{vehicle.rover.seed_sequence.entropy} (--seed reruns it), prefix {args.prefix}; "
                       f"{where}; Ctrl-C to stop", flush=True)
                 stop.wait(args.duration)
         finally:
