@@ -44,7 +44,7 @@ def register(subparsers: Any) -> None:
     clock.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
                        help="simulated time, as fast as possible while driving; deterministic for a seed (default)")
     clock.add_argument("--realtime", dest="lockstep", action="store_false", help="simulated time = wall clock")
-    p.add_argument("--seed", type=int, default=None, help="noise seed (default: random, logged)")
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default: random, printed on the start line)")
     p.add_argument("--camera", action="store_true", help="also publish rendered camera frames on <prefix>/<vehicle>/camera")
     p.add_argument("--no-goniometer", dest="goniometer", action="store_false",
                    help="publish no goniometer bearings: another sensor gives them (robustloc bridge vision with "
