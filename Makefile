@@ -41,8 +41,10 @@ stress: $(STAMP)
 	for r in $$(seq $(RUNS)); do echo "stress run $$r/$(RUNS), $(HOGS) CPU hogs"; \
 	  $(PY) -m pytest -q -x -p no:cacheprovider $(FAULT_TESTS) || exit 1; done
 
+# every benchmark with its defaults; no_guard.py is a report over two compare folders (docs/policy.md)
+BENCHMARKS := $(filter-out benchmarks/no_guard.py,$(sort $(wildcard benchmarks/*.py)))
 bench: $(STAMP)
-	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done
+	for b in $(BENCHMARKS); do $(PY) $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -19,3 +19,22 @@ def test_fig1b_refuses_a_run_without_its_checkpoints(args):
     assert p.returncode == 2 and p.stdout == ""
     lines = p.stderr.strip().splitlines()
     assert lines[-1].startswith("fig1b.py: error: --steps must be at least 80") and "Traceback" not in p.stderr
+
+
+def test_make_bench_runs_every_benchmark_that_needs_no_input():
+    # `make bench` runs each listed script with its defaults: none may require an argument
+    root = BENCHMARKS.parent
+    recipe = subprocess.run(["make", "-n", "-C", str(root), "bench"], capture_output=True, text=True, timeout=60).stdout
+    loop = next(line for line in recipe.splitlines() if line.startswith("for b in benchmarks/"))
+    listed = set(loop.split(" in ", 1)[1].split(";", 1)[0].split())
+    every = {f"benchmarks/{p.name}" for p in BENCHMARKS.glob("*.py")}
+    assert listed == every - {"benchmarks/no_guard.py"}
+    for script in sorted(listed):
+        usage = subprocess.run([sys.executable, str(root / script), "--help"], capture_output=True, text=True,
+                               timeout=120).stdout
+        head = usage.split("\n\n", 1)[0].replace("\n", " ")
+        words = [w for w in head.split()[2:] if not w.startswith("[") and not w.endswith("]")
+                 and not w.isupper() and not w.startswith("{")]
+        assert words == [], f"{script} needs {words}"
+    needs = subprocess.run([sys.executable, str(BENCHMARKS / "no_guard.py")], capture_output=True, text=True, timeout=60)
+    assert needs.returncode == 2 and "dirs" in needs.stderr
