@@ -118,12 +118,13 @@ def run_serve(args: argparse.Namespace) -> int:
     if args.zenoh_multicast_scouting:
         over["zenoh_multicast_scouting"] = True
     config = load_config(args.config, over, allow_unknown=args.allow_unknown)
-    if args.print_config:
+    wants_view = args.foxglove is not None or args.foxglove_record is not None
+    if wants_view and config.plan_candidates == 0:   # the view draws the scored candidates
+        config = dataclasses.replace(config, plan_candidates=FAN_CANDIDATES)
+    if args.print_config:   # what this run would use, the view's plan_candidates included
         print(to_toml(config), end="")
         return 0
     view = view_from_args(args)
-    if view is not None and config.plan_candidates == 0:   # the view draws the scored candidates
-        config = dataclasses.replace(config, plan_candidates=FAN_CANDIDATES)
     svc = Service(config, tlog_dir=args.tlog_dir)   # checks everything before the view binds its port
     stop, old = _stop_on_signals()
     try:

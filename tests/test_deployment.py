@@ -53,6 +53,12 @@ def test_sample_config_is_print_config_of_the_defaults_and_loads_back(capsys, tm
     assert zenoh_settings(again).multicast_scouting and zenoh_settings(again).config_file == "z.json5"
     monkeypatch.setenv("ZENOH_CONFIG", "/etc/z.json5")
     assert zenoh_settings(ServiceConfig()).config_file == "/etc/z.json5"
+    # --foxglove makes plan_candidates 0 into the view's fan for the run, and --print-config says so
+    assert main(["serve", "--print-config", "--foxglove", "0"]) == 0
+    assert "\nplan_candidates = 72\n" in capsys.readouterr().out
+    conf.write_text("[service]\nplan_candidates = 10\n")
+    assert main(["serve", "--config", str(conf), "--print-config", "--foxglove", "0"]) == 0
+    assert "\nplan_candidates = 10\n" in capsys.readouterr().out
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
