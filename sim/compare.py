@@ -39,9 +39,9 @@ from tqdm import tqdm
 from robustloc.errors import ConfigError
 from robustloc.graphs.planner import kernel_loaded
 from robustloc.sim.compare_run import COLUMNS, RunResult, RunSpec, simulate_run
+from robustloc.sim.oracle import ORACLES
 from robustloc.sim.plots import write_figures
 from robustloc.sim.report import REFERENCE, arrays, markdown, seeds_markdown, summarise
-from robustloc.sim.oracle import ORACLES
 from robustloc.sim.scenarios import PRESETS, Scenario, load_scenario
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 

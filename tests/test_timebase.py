@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from conftest import open_zenoh_pair
+
 from robustloc.bridges.messages import Bearing, MessageError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
@@ -91,8 +91,9 @@ def _bearing(t: float, clock: str = "boot") -> bytes:
 
 
 def test_a_unix_bearing_waits_for_system_time_then_maps_and_a_boot_bearing_in_unix_says_why(tmp_path):
-    from robustloc.service.core import ServiceCore
     from test_policy import Outputs, _mav, _wire
+
+    from robustloc.service.core import ServiceCore
 
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
     journal = Journal(config.journal)
