@@ -120,14 +120,31 @@ class Attitude:
     yaw: float   # rad, from +x (north) toward +y (east)
 
 
+#: commands that take a vehicle somewhere or change who drives it (mode, arming, a new
+#: position, mission, pause/continue, reverse, return): one of these accepted for another
+#: ground station means a human took the vehicle over
+TAKEOVER_COMMANDS = frozenset((
+    M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_DO_SET_MODE,
+    M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_DO_PAUSE_CONTINUE, M.MAV_CMD_DO_SET_REVERSE, M.MAV_CMD_MISSION_START,
+    M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_CMD_COMPONENT_ARM_DISARM))
+
+
 @dataclass(frozen=True)
 class CommandAck:
+    """``target_system``: the system whose command this answers (MAVLink 2 extension;
+    0 when the vehicle did not say, as in a MAVLink 1 frame)."""
+
     command: int
     result: int
+    target_system: int = 0
 
     @property
     def accepted(self) -> bool:
         return self.result == M.MAV_RESULT_ACCEPTED
+
+    def for_other_than(self, system: int) -> bool:
+        """It answers a command of a system other than ``system`` (another ground station)."""
+        return self.target_system not in (0, system)
 
 
 @dataclass(frozen=True)
@@ -168,7 +185,7 @@ def decode(msg: Any) -> Telemetry | None:
     if kind == "ATTITUDE":
         return Attitude(float(msg.yaw))
     if kind == "COMMAND_ACK":
-        return CommandAck(int(msg.command), int(msg.result))
+        return CommandAck(int(msg.command), int(msg.result), int(getattr(msg, "target_system", 0) or 0))
     if kind == "SYSTEM_TIME":
         return SystemTime(msg.time_unix_usec / 1e6, msg.time_boot_ms / 1000.0)
     if kind == "GPS_GLOBAL_ORIGIN":   # degE7, degE7, mm

@@ -55,6 +55,7 @@ from robustloc.bridges.autopilot import (
     LocalPosition,
     RequestMessage,
     SetMode,
+    TAKEOVER_COMMANDS,
     StatusText,
     SystemTime,
 )
@@ -270,7 +271,15 @@ class VehicleControl:
         elif isinstance(tm, GlobalOrigin):
             self._on_origin(vs, tm)
         elif isinstance(tm, CommandAck):
-            if tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
+            if tm.for_other_than(self.config.system_id):
+                # another ground station's command, answered on a link the service hears
+                self.counters["mavlink.ack_for_other"] += 1
+                if tm.accepted and tm.command in TAKEOVER_COMMANDS and self._commanding(vs):
+                    if vs.link == Link.READY:   # no arrival timeouts or re-sends while it is someone else's
+                        vs.link = Link.CONFIGURING
+                    self._operator_takeover(vs, f"system {tm.target_system} commanded it (command {tm.command} "
+                                                "accepted)")
+            elif tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
                 # the answer to the service's own request for the origin (:meth:`ask_origins`);
                 # any other (a ground station's) is an ack like the rest
                 vs.origin_asked = False
@@ -358,9 +367,16 @@ class VehicleControl:
         vs.hb_wall = now
         if vs.origin_wall is None:
             vs.origin_wall = now
+        before = None if vs.mode is None else (vs.mode, vs.armed)
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed
+        # the service only ever asks for GUIDED and for arming (its on_complete action comes
+        # after the mission): a change to another mode, or a disarm, is someone else's, also
+        # while it is still configuring the vehicle (a ground station taking a vehicle whose
+        # arming keeps failing); leaving INITIALISING is the autopilot's own boot
+        uncommanded = before is not None and before[0] != autopilot.Mode.INITIALISING and (
+            (vs.mode != before[0] and vs.mode != GUIDED) or (before[1] and not vs.armed))
         if vs.link in (Link.WAITING, Link.LOST):
             back = vs.link == Link.LOST
             log.info("vehicle %d heartbeat %s", vehicle, "back" if back else "seen")
@@ -372,8 +388,7 @@ class VehicleControl:
             vs.link = Link.CONFIGURING
             if back:
                 vs.back_wall = now
-        if vs.commanded and not guided and vs.link in (Link.READY, Link.CONFIGURING) \
-                and self.mission in (Mission.RUNNING, Mission.PAUSED):
+        if (uncommanded or (vs.link == Link.READY and not guided)) and self._commanding(vs):
             # the service did not command this: a pilot, a ground station, a failsafe, a reboot.
             # Seen just after the link came back (heartbeats of the outage arrive first), it is
             # most likely the vehicle's failsafe for the service's own lost link.
@@ -556,6 +571,12 @@ class VehicleControl:
         watching; the mission stays running in the journal and a restart resumes it."""
         if self.mission in (Mission.RUNNING, Mission.PAUSED):
             self._end_of_mission("service shutting down")
+
+    def _commanding(self, vs: VehicleState) -> bool:
+        """The service drives ``vs`` now (or is configuring it to): a change it did not make is an
+        operator's."""
+        return (vs.control == Control.SERVICE and vs.link in (Link.READY, Link.CONFIGURING)
+                and self.mission in (Mission.RUNNING, Mission.PAUSED))
 
     def _operator_takeover(self, vs: VehicleState, reason: str) -> None:
         """A ground station took ``vs`` over: stop commanding it at once (journaled)."""

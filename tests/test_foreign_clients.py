@@ -1,0 +1,199 @@
+"""Clients the service was not written against, over the real thing: a vehicle whose
+arming keeps failing while an operator takes it, a second ground station (pymavlink over
+UDP) sending the SITL rover somewhere else, and Zenoh gets with odd selectors and requests
+(docs/reliability.md#clients-it-has-not-met)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from conftest import free_port, open_zenoh_pair, query_json, wait_until
+from robustloc.bridges import keys
+from robustloc.bridges.autopilot import GUIDED, HOLD, Mode
+from robustloc.bridges.geodesy import local_to_geodetic
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+STANDS = 3.0   # s an operator's choice must stand: three of the service's command retries
+
+
+class PrearmFailingRover:
+    """A vehicle over real Zenoh (pymavlink codec) that boots through INITIALISING to MANUAL,
+    obeys DO_SET_MODE once initialised and refuses to arm (an ArduPilot whose pre-arm checks fail), with a
+    heartbeat and LOCAL_POSITION_NED at 10 Hz. ``mode`` set from the test is an operator's."""
+
+    def __init__(self, session) -> None:
+        self.link = MavlinkLink(session, 1, side="vehicle", source_system=1, source_component=1)
+        self.mode, self.armed = int(Mode.INITIALISING), False
+        self.commands: list[tuple[float, int, float]] = []   # (monotonic, command, param2) from the service
+        self.t0 = time.monotonic()
+        self._stop = threading.Event()
+        self.link.add_callback(self._on)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def heartbeat(self) -> None:
+        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        self.link.send(self.link.mav.heartbeat_encode(M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                      base, self.mode, M.MAV_STATE_ACTIVE))
+
+    def _run(self) -> None:
+        n = 0
+        while not self._stop.is_set():
+            if n == 5:
+                self.mode = int(Mode.MANUAL)   # the autopilot's own boot: INITIALISING -> INITIAL_MODE
+            self.heartbeat()
+            ms = int(1000 * (time.monotonic() - self.t0))
+            self.link.send(self.link.mav.local_position_ned_encode(ms, 0.0, 0.0, 0, 0, 0, 0))
+            n += 1
+            self._stop.wait(0.1)
+
+    def _on(self, msg) -> None:
+        if msg.get_type() != "COMMAND_LONG":
+            return
+        self.commands.append((time.monotonic(), int(msg.command), float(msg.param2)))
+        if msg.command == M.MAV_CMD_DO_SET_MODE and self.mode == Mode.INITIALISING:
+            result = M.MAV_RESULT_TEMPORARILY_REJECTED
+        elif msg.command == M.MAV_CMD_DO_SET_MODE:
+            self.mode, result = int(msg.param2), M.MAV_RESULT_ACCEPTED
+        elif msg.command == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            result = M.MAV_RESULT_FAILED   # "PreArm: ..."
+        else:
+            result = M.MAV_RESULT_UNSUPPORTED
+        self.link.send(self.link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                        msg.get_srcComponent()))
+        self.heartbeat()
+
+    def mode_or_arm_commands(self, since: float) -> list[tuple[float, int, float]]:
+        return [c for c in self.commands if c[0] > since and c[1] in (M.MAV_CMD_DO_SET_MODE,
+                                                                      M.MAV_CMD_COMPONENT_ARM_DISARM)]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.link.close()
+
+
+def test_an_operator_who_takes_a_vehicle_the_service_cannot_arm_keeps_it(tmp_path):
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=10, candidates=36, journal=str(tmp_path / "j.db"))
+    try:
+        with Service(config, session=pair.a) as svc:
+            rover = PrearmFailingRover(pair.b)
+            try:
+                # leaving INITIALISING is the autopilot's boot, not an operator: the service configures it
+                assert wait_until(lambda: rover.mode == GUIDED, 10), rover.commands
+                assert wait_until(lambda: svc.core.counters["command.arm"] >= 2, 10), "no arm retried"
+                assert svc.core.vehicles[1].control == "service"
+                rover.mode = int(HOLD)   # the operator, while the service keeps trying to arm
+                rover.heartbeat()
+                took = time.monotonic()
+                assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 5)
+                while time.monotonic() - took < STANDS:   # HOLD stands: no mode, no arm from the service
+                    assert rover.mode == HOLD
+                    time.sleep(0.05)
+                assert rover.mode_or_arm_commands(took) == []
+                health = query_json(pair.b, keys.service_queryable("robustloc", "health"))
+                assert health["vehicles_paused_by_operator"] == [1]
+                # the explicit resume hands it back: the service asks for GUIDED again
+                back = time.monotonic()
+                reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"),
+                                   {"command": "resume", "vehicle": 1})
+                assert reply["ok"] and reply["mission"]["paused_by_operator"] == {}
+                assert wait_until(lambda: rover.mode == GUIDED, 5)
+                assert (M.MAV_CMD_DO_SET_MODE, float(GUIDED)) in [(c, p) for _t, c, p in
+                                                                   rover.mode_or_arm_commands(back)]
+            finally:
+                rover.close()
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_second_ground_stations_goto_pauses_the_vehicle_and_stands(tmp_path):
+    port = free_port("udp")
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
+                           arrival_timeout=1.0)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=False,
+                                                         udp=(f"udpout:127.0.0.1:{port}",)), session=pair.b)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250, source_component=190)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            assert gcs.wait_heartbeat(timeout=10)
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30), "the mission did not start"
+            c = svc.core.counters
+            # another station's refused command is its own business, not a refusal of the service's
+            refused = c["rejected.mavlink"]
+            gcs.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 0, 9999, 0, 0, 0, 0, 0)
+            assert wait_until(lambda: c["mavlink.ack_for_other"] >= 1, 5)
+            assert c["rejected.mavlink"] == refused and svc.core.vehicles[1].control == "service"
+            # the operator sends the rover half a metre north of where it is, in GUIDED (its "fly to here")
+            here = sitl.state().believed
+            goal = (here[0] + 0.5, here[1])
+            lat, lon = local_to_geodetic(goal[0], goal[1], sitl.rover.origin[0], sitl.rover.origin[1])
+            gcs.mav.command_int_send(1, 1, 0, M.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, 0,
+                                     int(round(lat * 1e7)), int(round(lon * 1e7)), 0)
+            ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5,
+                                 condition=f"COMMAND_ACK.command=={M.MAV_CMD_DO_REPOSITION} and "
+                                           "COMMAND_ACK.target_system==250")
+            assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+            assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 5)
+            sent = c["command.target"], c["command.target_resent"]
+            assert "system 250" in svc.core.vehicles[1].control_reason
+            # the rover gets where the operator sent it, with nothing from the service meanwhile
+            assert wait_until(lambda: abs(sitl.state().believed[0] - goal[0]) < 0.02
+                              and abs(sitl.state().believed[1] - goal[1]) < 0.02, 10), sitl.state()
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < STANDS:   # past the arrival timeout: no re-send, no re-plan
+                assert (c["command.target"], c["command.target_resent"]) == sent
+                time.sleep(0.05)
+            assert sitl.state().mode == GUIDED
+            reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"),
+                               {"command": "resume", "vehicle": 1})
+            assert reply["ok"]
+            steps = svc.core.vehicles[1].steps
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= steps + 2, 20), "the mission did not go on"
+    finally:
+        gcs.close()
+        pair.b.close()
+        pair.a.close()
+
+
+def test_odd_gets_and_misdirected_requests_get_an_error_and_change_nothing(tmp_path):
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1, 2), journal=str(tmp_path / "j.db"), autostart=False)
+    try:
+        with Service(config, session=pair.a) as svc:
+            events = svc.core.journal.appended
+            plan = keys.plan("robustloc")
+            for selector in (f"{plan}?vehicle=abc", f"{plan}?vehicle=999", f"{plan}?vehicle=-1", f"{plan}?vehicle="):
+                replies = list(pair.b.get(selector, timeout=5.0))
+                assert len(replies) == 1 and replies[0].ok is None, selector
+                error = json.loads(replies[0].err.payload.to_bytes())
+                assert error["ok"] is False and "names no vehicle" in error["error"] and "\n" not in error["error"]
+            assert wait_until(lambda: svc.core.counters["rejected.get"] == 4, 5)
+            # a configured vehicle with no plan yet: no reply, as before the first sample
+            assert list(pair.b.get(f"{plan}?vehicle=2", timeout=2.0)) == []
+            mission = keys.service_queryable("robustloc", "mission")
+            for body in ({"candidates": 90}, {"command": "start", "force": True}, {"comand": "stop"}):
+                reply = query_json(pair.b, mission, body)
+                assert reply["ok"] is False and "mission request must be" in reply["error"], body
+            config_key = keys.service_queryable("robustloc", "config")
+            for body in ({"step": 1e-300}, {"max_steps": 10**22}):
+                reply = query_json(pair.b, config_key, body)
+                assert reply["ok"] is False and "must be" in reply["error"], body
+            assert svc.core.mission == "idle" and svc.core.config == config
+            assert svc.core.journal.appended == events
+            assert svc.core.counters["rejected.mission"] == 3 and svc.core.counters["rejected.config"] == 2
+    finally:
+        pair.b.close()
+        pair.a.close()
