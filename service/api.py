@@ -164,8 +164,11 @@ class ServiceApi:
             if name == "mission":
                 cmd = request.get("command") if isinstance(request, dict) else None
                 veh = request.get("vehicle") if isinstance(request, dict) else None
+                # a field it does not know (a config change sent here by mistake) is refused,
+                # not read as a status request that would answer ok
                 if not isinstance(request, dict) or (cmd is not None and not isinstance(cmd, str)) or (
-                        veh is not None and (isinstance(veh, bool) or not isinstance(veh, int))):
+                        veh is not None and (isinstance(veh, bool) or not isinstance(veh, int))) or (
+                        set(request) - {"command", "vehicle"}):
                     usage = ('mission request must be {"command": "start|pause|resume|stop|status"}, '
                              'or {"command": "resume", "vehicle": N}')
                     self.reject(name, usage)

@@ -57,6 +57,10 @@ PLAN_CPU_LIMIT = 0.05
 SERVICE_SYSTEM_ID = 245
 #: what the service commands the vehicles it controls when a mission ends
 ON_COMPLETE = ("hold", "disarm", "rtl", "none")
+#: m: the shortest step (below it no vehicle's position telemetry, float32 m, resolves the arrival)
+MIN_STEP = 1e-3
+#: the most steps or re-sends a count may ask for (a 32-bit signed integer, as every JSON reader holds)
+MAX_COUNT = 2**31 - 1
 RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget",
                 "plan_candidates")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file", "multicast_scouting")
@@ -214,8 +218,8 @@ def _validate(c: ServiceConfig) -> None:
     if not 0 <= c.plan_candidates <= MAX_SHOWN_CANDIDATES:
         raise ConfigError(f"plan_candidates must be in 0..{MAX_SHOWN_CANDIDATES}, got {c.plan_candidates}")
     for name in ("max_steps", "max_resends"):
-        if getattr(c, name) < 0:
-            raise ConfigError(f"{name} must be >= 0, got {getattr(c, name)}")
+        if not 0 <= getattr(c, name) <= MAX_COUNT:
+            raise ConfigError(f"{name} must be in 0..{MAX_COUNT}, got {getattr(c, name)}")
     if not math.isfinite(c.sigma_floor) or not (c.sigma_floor == -1.0 or 0.0 <= c.sigma_floor < math.pi):
         raise ConfigError(f"sigma_floor must be -1 (the scenario's bearing std) or in [0, pi) rad, got {c.sigma_floor}")
     nonneg = ("step", "covariance_budget", "arrival_tolerance", "reorder_window")
@@ -225,8 +229,8 @@ def _validate(c: ServiceConfig) -> None:
         if not math.isfinite(v) or v < 0 or (name in positive and v == 0):
             raise ConfigError(f"{name} must be a finite {'positive' if name in positive else 'non-negative'} "
                               f"number, got {v}")
-    if c.step > 1e4:
-        raise ConfigError(f"step must be at most 1e4 m, got {c.step}")
+    if c.step > 1e4 or 0 < c.step < MIN_STEP:
+        raise ConfigError(f"step must be 0 (the scenario's) or in {MIN_STEP:g}..1e4 m, got {c.step:g}")
     for name in ("system_id", "component_id"):
         if not 1 <= getattr(c, name) <= 255:
             raise ConfigError(f"{name} must be in 1..255, got {getattr(c, name)}")

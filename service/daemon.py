@@ -339,9 +339,16 @@ class Service:
 
     def _on_latest(self, topic: str, key: str, query: zenoh.Query) -> None:
         """The latest sample of ``topic``, under its own key: for plans one reply per
-        vehicle, newest last (``?vehicle=N`` for one); no reply before the first sample."""
+        vehicle, newest last (``?vehicle=N`` for one; a vehicle the service does not have is
+        an error reply, counted); no reply before the first sample."""
         latest = self._latest.get(topic, {})
         want = query.parameters.get("vehicle") if topic == "plan" else None
+        if want is not None and (not want.isdigit() or int(want) not in self.config.vehicles):
+            why = (f"vehicle={want!r} names no vehicle of this service "
+                   f"(vehicles: {', '.join(map(str, self.config.vehicles))})")
+            query.reply_err(json.dumps({"ok": False, "error": why}).encode())
+            self._enqueue(("refused", "get", why))   # counted by the worker, which owns the counters
+            return
         for slot, payload in latest.items():
             if want is None or want == str(slot):
                 query.reply(key, payload)
@@ -426,6 +433,8 @@ class Service:
                 core.handle_mavlink(item[1], item[2], now)
             elif kind == "query":
                 self._answer(core, item[1], item[2], item[3])
+            elif kind == "refused":   # a request a callback refused at once: counted here
+                core.reject(item[1], item[2])
         except StorageError:
             raise   # fail-stop: nothing more is accepted or commanded, the heartbeat stops
         except RobustlocError as exc:
