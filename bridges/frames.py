@@ -119,7 +119,7 @@ def split_frame(data: bytes | bytearray | memoryview) -> tuple[FrameMeta, str, m
         raise FrameError(f"camera sample header length {hlen} exceeds the sample ({len(view)} bytes)")
     try:
         header = json.loads(bytes(view[8:8 + hlen]).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise FrameError(f"camera frame header is not JSON: {exc}") from exc
     if not isinstance(header, dict) or header.get("type") != "camera_frame":
         raise FrameError("camera frame header has no type 'camera_frame'")

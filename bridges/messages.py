@@ -117,6 +117,8 @@ def _loads(data: bytes | bytearray | memoryview | str, kind: str) -> dict[str, A
         raise MessageError(f"{kind}: payload is not UTF-8: {exc}") from exc
     except json.JSONDecodeError as exc:
         raise MessageError(f"{kind}: payload is not JSON: {exc}") from exc
+    except RecursionError as exc:   # nesting deeper than the interpreter's stack: a few KiB of "["
+        raise MessageError(f"{kind}: payload is nested too deeply to decode") from exc
     if not isinstance(obj, dict):
         raise MessageError(f"{kind}: payload must be a JSON object, got {type(obj).__name__}")
     got_type = obj.get("type")
@@ -467,7 +469,7 @@ def decode_message(data: bytes | bytearray | memoryview | str) -> Bearing | Esti
     try:
         text = data if isinstance(data, str) else bytes(data).decode("utf-8")
         kind = json.loads(text, parse_constant=_reject_constant).get("type")
-    except (UnicodeDecodeError, json.JSONDecodeError, AttributeError) as exc:
+    except (UnicodeDecodeError, json.JSONDecodeError, AttributeError, RecursionError) as exc:
         raise MessageError(f"payload is not a JSON object: {exc}") from exc
     if kind not in MESSAGE_TYPES:
         raise MessageError(f"unknown message type {kind!r}; expected one of {sorted(MESSAGE_TYPES)}")

@@ -171,6 +171,7 @@ bearing_spec = st.one_of(
     st.tuples(st.just("text"), st.text(max_size=200)),
     st.tuples(st.just("truncated"), st.floats(0, 0.999)),
     st.tuples(st.just("oversized"), st.integers(MAX_PAYLOAD, 2 * MAX_PAYLOAD)),
+    st.tuples(st.just("nested"), st.integers(20_000, 30_000)),   # under 64 KiB, deeper than Python's stack
     st.tuples(st.just("not_object"), not_object),
     st.tuples(st.just("wrong_type"), st.sampled_from(("time", "azimuth", "sigma", "vehicle")), not_number),
     st.tuples(st.just("wrong_type"), st.sampled_from(("frame", "sensor")),
@@ -208,6 +209,8 @@ def bearing_payload(rig: Rig, spec) -> tuple[int, bytes]:
         return 1, full[:int(arg * len(full))]
     if kind == "oversized":
         return 1, dumps(dict(base, pad="x" * arg))
+    if kind == "nested":
+        return 1, dumps(dict(base, pad="@NEST@")).replace(b'"@NEST@"', b"[" * arg + b"]" * arg)
     if kind == "not_object":
         return 1, dumps(arg)
     if kind == "wrong_type":
@@ -431,6 +434,9 @@ mission_spec = st.one_of(
         lambda s: s not in ("", "status", "start", "resume", "pause", "stop"))),
     st.tuples(st.just("token"), st.sampled_from(BAD_TOKENS)),
     st.tuples(st.just("not_now"), st.just("pause")),   # the mission is stopped: nothing to pause
+    # a config change sent to the mission key, or a typo: refused, not answered as a status
+    st.tuples(st.just("unknown_field"), st.text(min_size=1, max_size=12).filter(lambda s: s not in ("command", "vehicle"))),
+    st.tuples(st.just("nested"), st.integers(20_000, 30_000)),
 )
 
 
@@ -449,6 +455,10 @@ def mission_payload(spec) -> bytes:
         return json.dumps({"command": spec[1]}).encode()
     if kind == "token":
         return f'{{"command": {spec[1]}}}'.encode()
+    if kind == "unknown_field":
+        return json.dumps({"command": "status", spec[1]: 1}).encode()
+    if kind == "nested":
+        return b'{"command": ' + b"[" * spec[1] + b"]" * spec[1] + b"}"
     raise AssertionError(kind)
 
 
