@@ -237,6 +237,33 @@ class _Secret(bytes):
     __str__ = __repr__
 
 
+def trust_timestamps_only_when_signed(mav: Any) -> None:
+    """Make ``mav`` (a pymavlink MAVLink object) keep a stream's replay timestamp only from a
+    frame whose signature matched. pymavlink's ``check_signature`` stores the timestamp of a
+    frame for its (link id, system, component) stream *before* it checks the HMAC, so one
+    frame signed with any key and a far-future timestamp made every genuine frame of that
+    stream a replay until the clock caught up (years); the MAVLink signing spec and
+    ArduPilot's C library update it only after the signature checks out. Idempotent."""
+    if getattr(mav, "_robustloc_checked_signature", False):
+        return
+    check = mav.check_signature
+
+    def checked(msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        stamps = mav.signing.stream_timestamps
+        stream = (msgbuf[-13], src_system, src_component)
+        before = stamps.get(stream)
+        ok = check(msgbuf, src_system, src_component)
+        if not ok:   # a forged or replayed frame leaves the stream as it was
+            if before is None:
+                stamps.pop(stream, None)
+            else:
+                stamps[stream] = before
+        return ok
+
+    mav.check_signature = checked
+    mav._robustloc_checked_signature = True
+
+
 class LinkSigner:
     """Signing state attached to one pymavlink ``MAVLink`` object.
 
@@ -257,6 +284,7 @@ class LinkSigner:
         mav.signing.link_id = config.link_id
         mav.signing.timestamp = initial
         mav.signing.allow_unsigned_callback = self._allow_unsigned
+        trust_timestamps_only_when_signed(mav)
         self._last_persist = time.monotonic()
         self._closed = False
         logger.info("MAVLink signing on (key file %s, link_id %d, allow unsigned: %s, timestamp %d)",

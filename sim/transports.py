@@ -22,7 +22,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from robustloc.bridges.mavlink_link import MavlinkLink
-from robustloc.bridges.signing import clock_timestamp, load_key
+from robustloc.bridges.signing import clock_timestamp, load_key, trust_timestamps_only_when_signed
 from robustloc.errors import TransportError
 
 logger = logging.getLogger(__name__)
@@ -67,6 +67,7 @@ class MavutilTransport:
             conn.setup_signing(load_key(signing.key_file), sign_outgoing=signing.sign_outgoing,
                                allow_unsigned_callback=lambda _mav, msg_id: _msg_name(msg_id) in allowed,
                                initial_timestamp=clock_timestamp(), link_id=signing.link_id)
+            trust_timestamps_only_when_signed(conn.mav)
         self.device = device
         self.conn = conn
         self._deliver = deliver

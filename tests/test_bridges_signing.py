@@ -9,6 +9,8 @@ import threading
 import pytest
 from conftest import wait_until
 
+from robustloc.bridges import keys
+from robustloc.bridges.framing import new_mavlink
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import (
     SigningConfig, clock_timestamp, generate_key_file, key_from_passphrase, load_key, read_saved_timestamp,
@@ -186,3 +188,23 @@ def test_passphrase_key_matches_mavproxy(tmp_path):
     assert load_key(path) == hashlib.sha256(b"correct horse").digest()
     with pytest.raises(SecurityError, match="already exists"):
         write_key_file(path, key_from_passphrase("x"))
+
+
+def test_a_forged_far_future_frame_does_not_lock_the_genuine_stream_out(zenoh_pair, key_file, tmp_path):
+    """One frame of the genuine stream's ids, signed with another key and stamped years ahead:
+    refused, and the genuine frames after it still pass (pymavlink alone kept its timestamp)."""
+    with _link(zenoh_pair.a, "vehicle", key_file) as vehicle, _link(zenoh_pair.b, "gcs", key_file) as gcs:
+        assert gcs.wait_for_peer(5.0) and vehicle.wait_for_peer(5.0)
+        gcs.send(_heartbeat(gcs))
+        assert vehicle.recv_match("HEARTBEAT", timeout=5.0) is not None
+        rogue = new_mavlink(255, 1)   # the ground station's system and component, its link id
+        rogue.signing.secret_key = load_key(generate_key_file(str(tmp_path / "rogue.key")))
+        rogue.signing.link_id, rogue.signing.sign_outgoing = 2, True
+        rogue.signing.timestamp = clock_timestamp() + 10**13   # about three years ahead
+        forged = bytes(_command(gcs).pack(rogue))
+        zenoh_pair.b.put(keys.mavlink_in(keys.DEFAULT_PREFIX, 1), forged)
+        assert _wait_counter(vehicle, "bad_signature", 1)
+        for _ in range(3):
+            gcs.send(_command(gcs))
+            assert vehicle.recv_match("COMMAND_LONG", timeout=5.0) is not None
+        assert vehicle.stats["bad_signature"] == 1
