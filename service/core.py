@@ -110,6 +110,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self._staged: list[tuple[str, int | None, dict]] = []
         self._received: float | None = None   # perf_counter of the first input of the coming step
         self.counter_sources: list = []   # callables -> {name: count}, merged into diagnostics
+        #: vehicle -> when (clock s) its autopilot's heartbeat last arrived, set by the transport
+        #: (service.daemon) before the heartbeat queues: the link's liveness, whatever the backlog
+        self.heard: dict[int, float] = {}
         self.bearing_keys = PayloadKeys(config.bearing_key, config.vehicles) if config.bearing_key else None
         self._restore()
         if self.mission == Mission.IDLE and config.autostart:
@@ -342,11 +345,12 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         vehicles' EKF origins."""
         self.ask_origins(now)
         for vs in self.vehicles.values():
-            if vs.hb_wall is not None and vs.link not in (Link.LOST, Link.REBOOTED) and \
-                    now - vs.hb_wall > self.config.heartbeat_timeout:
+            heard = None if vs.hb_wall is None else max(vs.hb_wall, self.heard.get(vs.vehicle, -math.inf))
+            if heard is not None and vs.link not in (Link.LOST, Link.REBOOTED) and \
+                    now - heard > self.config.heartbeat_timeout:
                 vs.link = Link.LOST
                 self.counters["vehicle.heartbeat_lost"] += 1
-                self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - vs.hb_wall:.1f} s: "
+                self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - heard:.1f} s: "
                                        "commanding stopped")
             if vs.link == Link.CONFIGURING:
                 self._configure(vs, now)

@@ -35,7 +35,7 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
-from robustloc.bridges import keys
+from robustloc.bridges import autopilot, keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import TlogWriter
@@ -149,6 +149,8 @@ class Service:
         self.zenoh_where = "a session opened by the caller"
         # topic -> {vehicle (plans) or 0: latest payload}, newest last; replaced, never mutated
         self._latest: dict[str, dict[int, bytes]] = {}
+        #: vehicle -> monotonic s its autopilot's heartbeat last arrived (written by the link's callback)
+        self._heard: dict[int, float] = {}
         #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
         self.listeners: list[Any] = []
 
@@ -168,7 +170,7 @@ class Service:
                 link = MavlinkLink(self.session, v, side="gcs", prefix=p, source_system=self.config.system_id,
                                    source_component=self.config.component_id, signing=signing, inline=True,
                                    recv_queue=False)
-                link.add_callback(lambda msg, v=v: self._enqueue(("mavlink", v, msg)))
+                link.add_callback(lambda msg, v=v: self._on_mavlink(v, msg))
                 self.links[v] = link
                 if self.tlog_dir is not None:
                     self._tlogs.append(self._open_tlog(v))
@@ -176,6 +178,7 @@ class Service:
             for topic in PUBLISHED:
                 self._declare_published(topic)
             self.core = ServiceCore(self.config, self.journal, _ZenohOutputs(self))
+            self.core.heard = self._heard
             self.core.counter_sources.append(self._link_counters)
             # history + recovery: bearings the vehicles published while this service was down
             # (or a link was cut) are fetched from their publishers' caches; the core skips
@@ -363,6 +366,14 @@ class Service:
             self._queue.put(item, timeout=ENQUEUE_BLOCK)
         except queue.Full:
             self.dropped += 1
+
+    def _on_mavlink(self, vehicle: int, msg: Any) -> None:
+        """A message of ``vehicle``'s link: its autopilot's heartbeat is noted as heard now,
+        before it queues, so a heartbeat waiting behind a burst of bearings still keeps the
+        link alive (ServiceCore.tick); then it goes to the worker like every input."""
+        if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == vehicle and autopilot.decode(msg).from_autopilot:
+            self._heard[vehicle] = time.monotonic()
+        self._enqueue(("mavlink", vehicle, msg))
 
     def _on_bearing(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)

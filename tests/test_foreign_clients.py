@@ -9,14 +9,16 @@ import json
 import threading
 import time
 
+import zenoh
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from conftest import free_port, open_zenoh_pair, query_json, wait_until
+from conftest import free_port, open_zenoh_pair, query_json, wait_until, zenoh_config
 from robustloc.bridges import keys
 from robustloc.bridges.autopilot import GUIDED, HOLD, Mode
 from robustloc.bridges.geodesy import local_to_geodetic
 from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.sim.scenarios import PRESETS
@@ -194,6 +196,38 @@ def test_odd_gets_and_misdirected_requests_get_an_error_and_change_nothing(tmp_p
             assert svc.core.mission == "idle" and svc.core.config == config
             assert svc.core.journal.appended == events
             assert svc.core.counters["rejected.mission"] == 3 and svc.core.counters["rejected.config"] == 2
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_burst_of_bearings_does_not_lose_the_vehicles_heartbeat(tmp_path):
+    """10 000 bearings as fast as a BLOCK publisher on a peer of its own puts them: the
+    vehicle's heartbeats wait behind them in the input queue, but the link's liveness is
+    when they arrived."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
+                           heartbeat_timeout=2.0)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=False), session=pair.b)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 2, 30), "the mission did not start"
+            assert query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})["ok"]
+            c = svc.core.counters
+            accepted, t = c["bearing.accepted"], svc.core.vehicles[1].telemetry_time
+            sensor = zenoh.open(zenoh_config(connect=(pair.endpoint,)))   # a sensor of its own, not the vehicle's link
+            assert wait_until(lambda: list(sensor.info.peers_zid()), 10)
+            pub = sensor.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
+            t0 = time.monotonic()
+            for i in range(10_000):
+                pub.put(Bearing(vehicle=1, time=t, azimuth=1.0 + 1e-4 * i, frame="world", sigma=0.1,
+                                sensor="burst", seq=1 + i).to_bytes())
+            assert wait_until(lambda: c["bearing.accepted"] - accepted >= 10_000, 60), c["bearing.accepted"] - accepted
+            drained = time.monotonic() - t0
+            assert c["vehicle.heartbeat_lost"] == 0, f"drained in {drained:.1f} s"
+            assert svc.dropped == 0 and svc.health()["status"] == "ok"
+            pub.undeclare()
+            sensor.close()
     finally:
         pair.b.close()
         pair.a.close()
