@@ -314,8 +314,12 @@ class Service:
             return None
         info = self.session.info
         p = self.config.prefix
+        vehicles = self.snapshot().get("vehicles", {})
+        others = "".join(f" (frames of system {', '.join(map(str, vehicles[v]['other_systems']))} come on vehicle "
+                         f"{v}'s key: is its SYSID_THISMAV {v}?)" for v in waiting
+                         if vehicles.get(v, {}).get("other_systems"))
         return (f"waiting for the heartbeat of vehicle{'s' if len(waiting) > 1 else ''} "
-                f"{', '.join(map(str, waiting))} on {', '.join(keys.mavlink_out(p, v) for v in waiting)}; "
+                f"{', '.join(map(str, waiting))} on {', '.join(keys.mavlink_out(p, v) for v in waiting)}{others}; "
                 f"zenoh {self.zenoh_where}; connected to {len(info.peers_zid())} peer(s), "
                 f"{len(info.routers_zid())} router(s)")
 

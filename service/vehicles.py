@@ -73,6 +73,8 @@ REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered bur
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
+#: other system ids remembered per vehicle key (a vehicle with another SYSID_THISMAV, a bridge's mix-up)
+MAX_OTHER_SYSTEMS = 8
 #: two vehicles' EKF origins further apart than this (m) put their local frames apart
 ORIGINS_AGREE_M = 0.05
 
@@ -166,6 +168,7 @@ class VehicleState:
     back_count: int = 0
     suspect: list = field(default_factory=list)   # Bearings that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
+    other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
 
@@ -239,6 +242,7 @@ class VehicleState:
             "position": list(self.telemetry[-1][1:]) if self.telemetry else None,
             "poses": len(self.pose_times) if self.pose_times is not None else 0,
             "origin": None if self.origin is None else list(self.origin),
+            "other_systems": sorted(self.other_systems),
         }
 
 
@@ -256,6 +260,8 @@ class VehicleControl:
             return
         if msg.get_srcSystem() != vehicle:
             self.counters["mavlink.wrong_system"] += 1
+            if len(vs.other_systems) < MAX_OTHER_SYSTEMS:   # shown while the service waits for it
+                vs.other_systems.add(msg.get_srcSystem())
             return
         self.counters[f"mavlink.{msg.get_type()}"] += 1
         tm = autopilot.decode(msg)

@@ -231,3 +231,23 @@ def test_a_burst_of_bearings_does_not_lose_the_vehicles_heartbeat(tmp_path):
     finally:
         pair.b.close()
         pair.a.close()
+
+
+def test_a_vehicle_with_another_system_id_on_the_key_is_named_while_the_service_waits(tmp_path):
+    """ArduPilot with SYSID_THISMAV 2 behind a bridge started for vehicle 1: its frames come on
+    vehicle 1's key. They are never taken for vehicle 1's, and the waiting line says whose they are."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"))
+    try:
+        with Service(config, session=pair.a) as svc, \
+                MavlinkLink(pair.b, 1, side="vehicle", source_system=2, source_component=1) as wrong:
+            def beat():
+                wrong.send(wrong.mav.heartbeat_encode(M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                      M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED, M.MAV_STATE_ACTIVE))
+                return "frames of system 2 come on vehicle 1's key" in (svc.waiting_report() or "")
+            assert wait_until(beat, 10, interval=0.2), svc.waiting_report()
+            assert svc.core.vehicles[1].link == "waiting" and svc.core.counters["mavlink.wrong_system"] >= 1
+            assert "robustloc/1/mavlink/out" in svc.waiting_report()
+    finally:
+        pair.b.close()
+        pair.a.close()
