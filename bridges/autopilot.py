@@ -129,6 +129,28 @@ TAKEOVER_COMMANDS = frozenset((
     M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_CMD_COMPONENT_ARM_DISARM))
 
 
+#: messages by which a ground station drives a vehicle itself: a position, a mode, its sticks
+_TAKEOVER_MESSAGES = frozenset(("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "SET_MODE",
+                                "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE"))
+
+
+def takeover_by(msg: Any, vehicle: int) -> str | None:
+    """What a ground station's message does to ``vehicle`` if it takes it over (a position
+    target, a mode, sticks or RC override, a :data:`TAKEOVER_COMMANDS` command, a guided
+    MISSION_ITEM with current = 2), else None (heartbeats, parameter and stream requests)."""
+    target = getattr(msg, "target_system", getattr(msg, "target", None))
+    if target not in (vehicle, 0):
+        return None
+    kind = msg.get_type()
+    if kind in _TAKEOVER_MESSAGES:
+        return kind
+    if kind in ("COMMAND_LONG", "COMMAND_INT") and msg.command in TAKEOVER_COMMANDS:
+        return f"{kind} {msg.command}"
+    if kind in ("MISSION_ITEM", "MISSION_ITEM_INT") and msg.current == 2:
+        return f"{kind} (guided)"
+    return None
+
+
 @dataclass(frozen=True)
 class CommandAck:
     """``target_system``: the system whose command this answers (MAVLink 2 extension;

@@ -33,7 +33,7 @@ from robustloc.bridges.framing import (
     BAD_CRC, BAD_SIGNATURE, GARBAGE, TRUNCATED, UNKNOWN_ID, UNSIGNED_REJECTED,
     decode_frame, load_dialect, new_mavlink, split_frames,
 )
-from robustloc.bridges.signing import LinkSigner, SigningConfig
+from robustloc.bridges.signing import LinkSigner, SigningConfig, verify_only
 from robustloc.errors import InputError, TransportError
 
 logger = logging.getLogger(__name__)
@@ -104,6 +104,12 @@ class MavlinkLink:
         self._stats = dict.fromkeys(self.COUNTERS, 0)
         self._stats_lock = threading.Lock()
         self._callbacks: list[MessageCallback] = []
+        self._peer_callbacks: list[MessageCallback] = []
+        self._peer_subscriber = None
+        self._peer_mav: Any = None
+        self._signing = signing
+        self._ids = (source_system, source_component)
+        self._session = session
         self._taps: list[Callable[[bytes], None]] = []
         self._inbox: queue.Queue[bytes | None] = queue.Queue(maxsize=queue_size)
         self._messages: queue.Queue[Any] | None = queue.Queue(maxsize=queue_size) if recv_queue else None
@@ -150,6 +156,44 @@ class MavlinkLink:
         if not callable(fn):
             raise InputError(f"callback must be callable, got {fn!r}")
         self._callbacks.append(fn)
+
+    def add_peer_callback(self, fn: MessageCallback) -> None:
+        """Call ``fn(msg)`` for every good message that *another* node sends on this link's
+        own direction (on the gcs side: another ground station's commands to the vehicle),
+        on the Zenoh thread (keep it quick: hand off). Decoded by a codec of their own; with
+        signing, only frames that verify with the link's key (unsigned ones the vehicle
+        would drop are not delivered). The link's own frames (its system and component
+        ids) are skipped. The first call subscribes to the key."""
+        if not callable(fn):
+            raise InputError(f"callback must be callable, got {fn!r}")
+        self._peer_callbacks.append(fn)
+        if self._peer_subscriber is not None:
+            return
+        self._peer_mav = new_mavlink(0, 0, self.dialect)
+        if self._signing is not None:
+            verify_only(self._signing, self._peer_mav, self.dialect)
+        try:
+            self._peer_subscriber = self._session.declare_subscriber(self.tx_key, self._on_peer_sample)
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot listen to {self.tx_key}: {exc}") from exc
+
+    def _on_peer_sample(self, sample: zenoh.Sample) -> None:
+        chunks, _ = split_frames(sample.payload.to_bytes(), final=True)
+        for chunk in chunks:
+            if chunk.error is not None:
+                continue
+            with self._rx_lock:
+                if self._closed.is_set():
+                    return
+                msg, error = decode_frame(self._peer_mav, self.dialect, chunk.data)
+            if error is not None or (msg.get_srcSystem(), msg.get_srcComponent()) == self._ids:
+                continue
+            for fn in list(self._peer_callbacks):
+                try:
+                    fn(msg)
+                except Exception:  # a user callback must not kill the link
+                    self._count("callback_errors")
+                    logger.exception("MAVLink peer callback %r failed on %s", fn, msg.get_type())
 
     def add_frame_tap(self, fn: Callable[[bytes], None]) -> None:
         """Call ``fn(frame)`` with every raw frame this link sends and every good frame it
@@ -231,7 +275,9 @@ class MavlinkLink:
             return
         with self._pub_lock:
             self._closed.set()
-            for entity in (self._subscriber, self._matching_listener, self._publisher):
+            for entity in (self._subscriber, self._peer_subscriber, self._matching_listener, self._publisher):
+                if entity is None:
+                    continue
                 try:
                     entity.undeclare()
                 except (zenoh.ZError, RuntimeError) as exc:  # session already closed / entity busy

@@ -264,6 +264,19 @@ def trust_timestamps_only_when_signed(mav: Any) -> None:
     mav._robustloc_checked_signature = True
 
 
+def verify_only(config: SigningConfig, mav: Any, dialect: ModuleType) -> None:
+    """Set ``mav`` up to check signatures with ``config``'s key (its ``allow_unsigned`` types
+    admitted unsigned) without signing or saving a timestamp: a codec that only listens,
+    to frames of other senders (:meth:`MavlinkLink.add_peer_callback`)."""
+    allowed = message_ids(dialect, config.allow_unsigned)
+    mav.signing.secret_key = _Secret(load_key(config.key_file))
+    mav.signing.sign_outgoing = False
+    mav.signing.link_id = config.link_id
+    mav.signing.timestamp = clock_timestamp()
+    mav.signing.allow_unsigned_callback = lambda _mav, msgid: msgid in allowed
+    trust_timestamps_only_when_signed(mav)
+
+
 class LinkSigner:
     """Signing state attached to one pymavlink ``MAVLink`` object.
 

@@ -171,6 +171,8 @@ class Service:
                                    source_component=self.config.component_id, signing=signing, inline=True,
                                    recv_queue=False)
                 link.add_callback(lambda msg, v=v: self._on_mavlink(v, msg))
+                # another ground station's commands on the same key: the operator takes over
+                link.add_peer_callback(lambda msg, v=v: self._on_station(v, msg))
                 self.links[v] = link
                 if self.tlog_dir is not None:
                     self._tlogs.append(self._open_tlog(v))
@@ -379,6 +381,11 @@ class Service:
             self._heard[vehicle] = time.monotonic()
         self._enqueue(("mavlink", vehicle, msg))
 
+    def _on_station(self, vehicle: int, msg: Any) -> None:
+        """Another node's message to ``vehicle``: only those that drive it go to the worker."""
+        if autopilot.takeover_by(msg, vehicle) is not None:
+            self._enqueue(("station", vehicle, msg))
+
     def _on_bearing(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         parts = key.split("/")
@@ -446,6 +453,8 @@ class Service:
                 core.handle_bearing_payload(item[1], item[2], now, received=item[3], attachment=item[4])
             elif kind == "mavlink":
                 core.handle_mavlink(item[1], item[2], now)
+            elif kind == "station":
+                core.handle_other_station(item[1], item[2])
             elif kind == "query":
                 self._answer(core, item[1], item[2], item[3])
             elif kind == "refused":   # a request a callback refused at once: counted here

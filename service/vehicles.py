@@ -280,11 +280,9 @@ class VehicleControl:
             if tm.for_other_than(self.config.system_id):
                 # another ground station's command, answered on a link the service hears
                 self.counters["mavlink.ack_for_other"] += 1
-                if tm.accepted and tm.command in TAKEOVER_COMMANDS and self._commanding(vs):
-                    if vs.link == Link.READY:   # no arrival timeouts or re-sends while it is someone else's
-                        vs.link = Link.CONFIGURING
-                    self._operator_takeover(vs, f"system {tm.target_system} commanded it (command {tm.command} "
-                                                "accepted)")
+                if tm.accepted and tm.command in TAKEOVER_COMMANDS:
+                    self._taken_by_station(vs, f"system {tm.target_system} commanded it (command {tm.command} "
+                                               "accepted)")
             elif tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
                 # the answer to the service's own request for the origin (:meth:`ask_origins`);
                 # any other (a ground station's) is an ack like the rest
@@ -308,6 +306,24 @@ class VehicleControl:
                         self._check_unix_bearing(vs, b, now)
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
+
+    def handle_other_station(self, vehicle: int, msg: Any) -> None:
+        """A message another node (not the service) sent to ``vehicle`` on its command key:
+        one that drives it (:func:`autopilot.takeover_by`) is a ground station taking it."""
+        vs = self.vehicles.get(vehicle)
+        what = None if vs is None else autopilot.takeover_by(msg, vehicle)
+        if what is None:
+            return
+        self.counters["mavlink.other_station_command"] += 1
+        self._taken_by_station(vs, f"system {msg.get_srcSystem()} sent it {what}")
+
+    def _taken_by_station(self, vs: VehicleState, reason: str) -> None:
+        """Another ground station drove ``vs``: paused by its operator, if the service drives it."""
+        if not self._commanding(vs):
+            return
+        if vs.link == Link.READY:   # no arrival timeouts or re-sends while it is someone else's
+            vs.link = Link.CONFIGURING
+        self._operator_takeover(vs, reason)
 
     def _on_origin(self, vs: VehicleState, o: GlobalOrigin) -> None:
         """GPS_GLOBAL_ORIGIN: the geodetic point of the vehicle's LOCAL_NED origin. The first

@@ -208,3 +208,21 @@ def test_a_forged_far_future_frame_does_not_lock_the_genuine_stream_out(zenoh_pa
             gcs.send(_command(gcs))
             assert vehicle.recv_match("COMMAND_LONG", timeout=5.0) is not None
         assert vehicle.stats["bad_signature"] == 1
+
+
+def test_peer_callbacks_hear_other_stations_only_when_their_frames_verify(zenoh_pair, key_file, tmp_path):
+    """The service's side hears another ground station's commands on the vehicle's key only
+    if they are signed with the vehicle's key (those the vehicle obeys); its own are skipped."""
+    heard = []
+    with _link(zenoh_pair.a, "gcs", key_file) as service:
+        service.add_peer_callback(lambda msg: heard.append((msg.get_srcSystem(), msg.get_type())))
+        with _link(zenoh_pair.b, "gcs", key_file, sysid=250) as station, \
+                _link(zenoh_pair.b, "gcs", sysid=251) as plain, \
+                _link(zenoh_pair.b, "gcs", generate_key_file(str(tmp_path / "other.key")), sysid=252) as rogue:
+            assert station.wait_for_peer(5.0)
+            service.send(_command(service))   # its own: skipped
+            for link in (plain, rogue, station):
+                link.send(_command(link))
+            assert wait_until(lambda: heard, 5.0)
+            assert not wait_until(lambda: len(heard) > 1, 1.0)
+            assert heard == [(250, "COMMAND_LONG")]

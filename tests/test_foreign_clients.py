@@ -6,6 +6,7 @@ UDP) sending the SITL rover somewhere else, and Zenoh gets with odd selectors an
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 
@@ -14,8 +15,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from conftest import free_port, open_zenoh_pair, query_json, wait_until, zenoh_config
-from robustloc.bridges import keys
-from robustloc.bridges.autopilot import GUIDED, HOLD, Mode
+from robustloc.bridges import autopilot, keys
+from robustloc.bridges.autopilot import GUIDED, HOLD, GoTo, Mode
 from robustloc.bridges.geodesy import local_to_geodetic
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
@@ -151,6 +152,10 @@ def test_a_second_ground_stations_goto_pauses_the_vehicle_and_stands(tmp_path):
             assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 5)
             sent = c["command.target"], c["command.target_resent"]
             assert "system 250" in svc.core.vehicles[1].control_reason
+            # a target of the service's may have crossed the operator's on the wire: the
+            # operator's next one stands
+            gcs.mav.command_int_send(1, 1, 0, M.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, 0,
+                                     int(round(lat * 1e7)), int(round(lon * 1e7)), 0)
             # the rover gets where the operator sent it, with nothing from the service meanwhile
             assert wait_until(lambda: abs(sitl.state().believed[0] - goal[0]) < 0.02
                               and abs(sitl.state().believed[1] - goal[1]) < 0.02, 10), sitl.state()
@@ -248,6 +253,41 @@ def test_a_vehicle_with_another_system_id_on_the_key_is_named_while_the_service_
             assert wait_until(beat, 10, interval=0.2), svc.waiting_report()
             assert svc.core.vehicles[1].link == "waiting" and svc.core.counters["mavlink.wrong_system"] >= 1
             assert "robustloc/1/mavlink/out" in svc.waiting_report()
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_second_ground_station_on_the_zenoh_link_driving_the_rover_pauses_it(tmp_path):
+    """A station of its own (system 250) on the rover's ``mavlink/in`` key sends it a position
+    target in GUIDED (no COMMAND_ACK comes for that): the service stops sending its own."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
+                           arrival_timeout=1.0)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=4, lockstep=False), session=pair.b)
+    try:
+        with Service(config, session=pair.a) as svc, sitl, \
+                MavlinkLink(pair.b, 1, side="gcs", source_system=250, source_component=190) as station:
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30), "the mission did not start"
+            c = svc.core.counters
+            station.send(station.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+            station.send(station.mav.param_request_list_encode(1, 1))   # looking is not driving
+            here = sitl.state().believed
+            goal = (here[0] - 0.3, here[1] + 0.2)
+            station.send(autopilot.encode(station.mav, 1, GoTo(goal[0], goal[1])))
+            assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 5)
+            assert c["mavlink.other_station_command"] == 1
+            assert "system 250 sent it SET_POSITION_TARGET_LOCAL_NED" in svc.core.vehicles[1].control_reason
+            sent = c["command.target"], c["command.target_resent"]
+            # a target of the service's may have crossed the operator's on the wire: the
+            # operator's next one stands
+            station.send(autopilot.encode(station.mav, 1, GoTo(goal[0], goal[1])))
+            assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 10), sitl.state()
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < STANDS:   # past the arrival timeout: nothing from the service
+                assert (c["command.target"], c["command.target_resent"]) == sent
+                time.sleep(0.05)
+            assert math.dist(sitl.state().believed[:2], goal) < 0.02
     finally:
         pair.b.close()
         pair.a.close()
