@@ -188,12 +188,7 @@ class MavlinkLink:
                 msg, error = decode_frame(self._peer_mav, self.dialect, chunk.data)
             if error is not None or (msg.get_srcSystem(), msg.get_srcComponent()) == self._ids:
                 continue
-            for fn in list(self._peer_callbacks):
-                try:
-                    fn(msg)
-                except Exception:  # a user callback must not kill the link
-                    self._count("callback_errors")
-                    logger.exception("MAVLink peer callback %r failed on %s", fn, msg.get_type())
+            self._call(self._peer_callbacks, msg)
 
     def add_frame_tap(self, fn: Callable[[bytes], None]) -> None:
         """Call ``fn(frame)`` with every raw frame this link sends and every good frame it
@@ -377,13 +372,16 @@ class MavlinkLink:
         self._count(reason)
         logger.debug("link %s/%d dropped %d bytes: %s", self.side, self.vehicle, len(frame), reason)
 
-    def _deliver(self, msg: Any) -> None:
-        for fn in list(self._callbacks):
+    def _call(self, callbacks: list[MessageCallback], msg: Any) -> None:
+        for fn in list(callbacks):
             try:
                 fn(msg)
             except Exception:  # a user callback must not kill the link
                 self._count("callback_errors")
                 logger.exception("MAVLink callback %r failed on %s", fn, msg.get_type())
+
+    def _deliver(self, msg: Any) -> None:
+        self._call(self._callbacks, msg)
         if self._messages is None:
             return
         while True:
