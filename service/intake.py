@@ -126,7 +126,7 @@ class BearingIntake:
         ref = vs.newest_time
         if b.time > ref + FUTURE_TOLERANCE:
             hint = ' (a Unix time? send it with "clock": "unix")' if b.time > UNIX_LOOKING else ""
-            self.reject("bearing", f"timestamp {b.time:.3f} s is {b.time - ref:.1f} s ahead of "
+            self.reject("bearing", f"timestamp {_seconds(b.time)} s is {_seconds(b.time - ref, 1)} s ahead of "
                                    f"vehicle {b.vehicle}'s telemetry on its boot clock" + hint)
             return
         if b.time < vs.last_bearing_time - self.config.reorder_window:
@@ -201,3 +201,8 @@ class BearingIntake:
         apply_event(self.est, ("vehicle", ev))
         vs.registered = True
         vs.start_poses(t, (x, y), self.history)
+
+
+def _seconds(t: float, decimals: int = 3) -> str:
+    """A time for a one-line reason: fixed decimals, or 3 significant digits when huge (1e300 s)."""
+    return f"{t:.{decimals}f}" if abs(t) < 1e12 else f"{t:.3g}"
