@@ -162,8 +162,8 @@ class MavlinkLink:
         own direction (on the gcs side: another ground station's commands to the vehicle),
         on the Zenoh thread (keep it quick: hand off). Decoded by a codec of their own; with
         signing, only frames that verify with the link's key (unsigned ones the vehicle
-        would drop are not delivered). The link's own frames (its system and component
-        ids) are skipped. The first call subscribes to the key."""
+        would drop are not delivered). Frames put by the link's own session, or with its
+        system and component ids, are skipped. The first call subscribes to the key."""
         if not callable(fn):
             raise InputError(f"callback must be callable, got {fn!r}")
         self._peer_callbacks.append(fn)
@@ -173,7 +173,9 @@ class MavlinkLink:
         if self._signing is not None:
             verify_only(self._signing, self._peer_mav, self.dialect)
         try:
-            self._peer_subscriber = self._session.declare_subscriber(self.tx_key, self._on_peer_sample)
+            # other sessions only: the link's own puts are not decoded again on its send path
+            self._peer_subscriber = self._session.declare_subscriber(self.tx_key, self._on_peer_sample,
+                                                                     allowed_origin=zenoh.Locality.REMOTE)
         except zenoh.ZError as exc:
             raise TransportError(f"cannot listen to {self.tx_key}: {exc}") from exc
 
