@@ -241,8 +241,8 @@ def trust_timestamps_only_when_signed(mav: Any) -> None:
     """Make ``mav`` (a pymavlink MAVLink object) keep a stream's replay timestamp only from a
     frame whose signature matched. pymavlink's ``check_signature`` stores the timestamp of a
     frame for its (link id, system, component) stream *before* it checks the HMAC, so one
-    frame signed with any key and a far-future timestamp made every genuine frame of that
-    stream a replay until the clock caught up (years); the MAVLink signing spec and
+    frame signed with any key and a far-future timestamp would make every genuine frame of
+    that stream a replay until the clock caught up (years); the MAVLink signing spec and
     ArduPilot's C library update it only after the signature checks out. Idempotent."""
     if getattr(mav, "_robustloc_checked_signature", False):
         return
