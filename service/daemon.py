@@ -35,7 +35,7 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
-from robustloc.bridges import keys
+from robustloc.bridges import autopilot, keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import TlogWriter
@@ -149,6 +149,8 @@ class Service:
         self.zenoh_where = "a session opened by the caller"
         # topic -> {vehicle (plans) or 0: latest payload}, newest last; replaced, never mutated
         self._latest: dict[str, dict[int, bytes]] = {}
+        #: vehicle -> monotonic s its autopilot's heartbeat last arrived (written by the link's callback)
+        self._heard: dict[int, float] = {}
         #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
         self.listeners: list[Any] = []
 
@@ -168,7 +170,9 @@ class Service:
                 link = MavlinkLink(self.session, v, side="gcs", prefix=p, source_system=self.config.system_id,
                                    source_component=self.config.component_id, signing=signing, inline=True,
                                    recv_queue=False)
-                link.add_callback(lambda msg, v=v: self._enqueue(("mavlink", v, msg)))
+                link.add_callback(lambda msg, v=v: self._on_mavlink(v, msg))
+                # another ground station's commands on the same key: the operator takes over
+                link.add_peer_callback(lambda msg, v=v: self._on_station(v, msg))
                 self.links[v] = link
                 if self.tlog_dir is not None:
                     self._tlogs.append(self._open_tlog(v))
@@ -176,6 +180,7 @@ class Service:
             for topic in PUBLISHED:
                 self._declare_published(topic)
             self.core = ServiceCore(self.config, self.journal, _ZenohOutputs(self))
+            self.core.heard = self._heard
             self.core.counter_sources.append(self._link_counters)
             # history + recovery: bearings the vehicles published while this service was down
             # (or a link was cut) are fetched from their publishers' caches; the core skips
@@ -311,8 +316,12 @@ class Service:
             return None
         info = self.session.info
         p = self.config.prefix
+        vehicles = self.snapshot().get("vehicles", {})
+        others = "".join(f" (frames of system {', '.join(map(str, vehicles[v]['other_systems']))} come on vehicle "
+                         f"{v}'s key: is its SYSID_THISMAV {v}?)" for v in waiting
+                         if vehicles.get(v, {}).get("other_systems"))
         return (f"waiting for the heartbeat of vehicle{'s' if len(waiting) > 1 else ''} "
-                f"{', '.join(map(str, waiting))} on {', '.join(keys.mavlink_out(p, v) for v in waiting)}; "
+                f"{', '.join(map(str, waiting))} on {', '.join(keys.mavlink_out(p, v) for v in waiting)}{others}; "
                 f"zenoh {self.zenoh_where}; connected to {len(info.peers_zid())} peer(s), "
                 f"{len(info.routers_zid())} router(s)")
 
@@ -339,9 +348,16 @@ class Service:
 
     def _on_latest(self, topic: str, key: str, query: zenoh.Query) -> None:
         """The latest sample of ``topic``, under its own key: for plans one reply per
-        vehicle, newest last (``?vehicle=N`` for one); no reply before the first sample."""
+        vehicle, newest last (``?vehicle=N`` for one; a vehicle the service does not have is
+        an error reply, counted); no reply before the first sample."""
         latest = self._latest.get(topic, {})
         want = query.parameters.get("vehicle") if topic == "plan" else None
+        if want is not None and (not want.isdigit() or int(want) not in self.config.vehicles):
+            why = (f"vehicle={want!r} names no vehicle of this service "
+                   f"(vehicles: {', '.join(map(str, self.config.vehicles))})")
+            query.reply_err(json.dumps({"ok": False, "error": why}).encode())
+            self._enqueue(("refused", "get", why))   # counted by the worker, which owns the counters
+            return
         for slot, payload in latest.items():
             if want is None or want == str(slot):
                 query.reply(key, payload)
@@ -356,6 +372,19 @@ class Service:
             self._queue.put(item, timeout=ENQUEUE_BLOCK)
         except queue.Full:
             self.dropped += 1
+
+    def _on_mavlink(self, vehicle: int, msg: Any) -> None:
+        """A message of ``vehicle``'s link: its autopilot's heartbeat is noted as heard now,
+        before it queues, so a heartbeat waiting behind a burst of bearings still keeps the
+        link alive (ServiceCore.tick); then it goes to the worker like every input."""
+        if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == vehicle and autopilot.decode(msg).from_autopilot:
+            self._heard[vehicle] = time.monotonic()
+        self._enqueue(("mavlink", vehicle, msg))
+
+    def _on_station(self, vehicle: int, msg: Any) -> None:
+        """Another node's message to ``vehicle``: only those that drive it go to the worker."""
+        if autopilot.takeover_by(msg, vehicle) is not None:
+            self._enqueue(("station", vehicle, msg))
 
     def _on_bearing(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -424,8 +453,12 @@ class Service:
                 core.handle_bearing_payload(item[1], item[2], now, received=item[3], attachment=item[4])
             elif kind == "mavlink":
                 core.handle_mavlink(item[1], item[2], now)
+            elif kind == "station":
+                core.handle_other_station(item[1], item[2])
             elif kind == "query":
                 self._answer(core, item[1], item[2], item[3])
+            elif kind == "refused":   # a request a callback refused at once: counted here
+                core.reject(item[1], item[2])
         except StorageError:
             raise   # fail-stop: nothing more is accepted or commanded, the heartbeat stops
         except RobustlocError as exc:

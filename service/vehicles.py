@@ -55,6 +55,7 @@ from robustloc.bridges.autopilot import (
     LocalPosition,
     RequestMessage,
     SetMode,
+    TAKEOVER_COMMANDS,
     StatusText,
     SystemTime,
 )
@@ -72,6 +73,8 @@ REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered bur
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
+#: other system ids remembered per vehicle key (a vehicle with another SYSID_THISMAV, a bridge's mix-up)
+MAX_OTHER_SYSTEMS = 8
 #: two vehicles' EKF origins further apart than this (m) put their local frames apart
 ORIGINS_AGREE_M = 0.05
 
@@ -165,6 +168,7 @@ class VehicleState:
     back_count: int = 0
     suspect: list = field(default_factory=list)   # Bearings that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
+    other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
 
@@ -238,6 +242,7 @@ class VehicleState:
             "position": list(self.telemetry[-1][1:]) if self.telemetry else None,
             "poses": len(self.pose_times) if self.pose_times is not None else 0,
             "origin": None if self.origin is None else list(self.origin),
+            "other_systems": sorted(self.other_systems),
         }
 
 
@@ -255,6 +260,8 @@ class VehicleControl:
             return
         if msg.get_srcSystem() != vehicle:
             self.counters["mavlink.wrong_system"] += 1
+            if len(vs.other_systems) < MAX_OTHER_SYSTEMS:   # shown while the service waits for it
+                vs.other_systems.add(msg.get_srcSystem())
             return
         self.counters[f"mavlink.{msg.get_type()}"] += 1
         tm = autopilot.decode(msg)
@@ -270,7 +277,13 @@ class VehicleControl:
         elif isinstance(tm, GlobalOrigin):
             self._on_origin(vs, tm)
         elif isinstance(tm, CommandAck):
-            if tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
+            if tm.for_other_than(self.config.system_id):
+                # another ground station's command, answered on a link the service hears
+                self.counters["mavlink.ack_for_other"] += 1
+                if tm.accepted and tm.command in TAKEOVER_COMMANDS:
+                    self._taken_by_station(vs, f"system {tm.target_system} commanded it (command {tm.command} "
+                                               "accepted)")
+            elif tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
                 # the answer to the service's own request for the origin (:meth:`ask_origins`);
                 # any other (a ground station's) is an ack like the rest
                 vs.origin_asked = False
@@ -293,6 +306,24 @@ class VehicleControl:
                         self._check_unix_bearing(vs, b, now)
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
+
+    def handle_other_station(self, vehicle: int, msg: Any) -> None:
+        """A message another node (not the service) sent to ``vehicle`` on its command key:
+        one that drives it (:func:`autopilot.takeover_by`) is a ground station taking it."""
+        vs = self.vehicles.get(vehicle)
+        what = None if vs is None else autopilot.takeover_by(msg, vehicle)
+        if what is None:
+            return
+        self.counters["mavlink.other_station_command"] += 1
+        self._taken_by_station(vs, f"system {msg.get_srcSystem()} sent it {what}")
+
+    def _taken_by_station(self, vs: VehicleState, reason: str) -> None:
+        """Another ground station drove ``vs``: paused by its operator, if the service drives it."""
+        if not self._commanding(vs):
+            return
+        if vs.link == Link.READY:   # no arrival timeouts or re-sends while it is someone else's
+            vs.link = Link.CONFIGURING
+        self._operator_takeover(vs, reason)
 
     def _on_origin(self, vs: VehicleState, o: GlobalOrigin) -> None:
         """GPS_GLOBAL_ORIGIN: the geodetic point of the vehicle's LOCAL_NED origin. The first
@@ -358,9 +389,16 @@ class VehicleControl:
         vs.hb_wall = now
         if vs.origin_wall is None:
             vs.origin_wall = now
+        before = None if vs.mode is None else (vs.mode, vs.armed)
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed
+        # the service only ever asks for GUIDED and for arming (its on_complete action comes
+        # after the mission): a change to another mode, or a disarm, is someone else's, also
+        # while it is still configuring the vehicle (a ground station taking a vehicle whose
+        # arming keeps failing); leaving INITIALISING is the autopilot's own boot
+        uncommanded = before is not None and before[0] != autopilot.Mode.INITIALISING and (
+            (vs.mode != before[0] and vs.mode != GUIDED) or (before[1] and not vs.armed))
         if vs.link in (Link.WAITING, Link.LOST):
             back = vs.link == Link.LOST
             log.info("vehicle %d heartbeat %s", vehicle, "back" if back else "seen")
@@ -372,8 +410,7 @@ class VehicleControl:
             vs.link = Link.CONFIGURING
             if back:
                 vs.back_wall = now
-        if vs.commanded and not guided and vs.link in (Link.READY, Link.CONFIGURING) \
-                and self.mission in (Mission.RUNNING, Mission.PAUSED):
+        if (uncommanded or (vs.link == Link.READY and not guided)) and self._commanding(vs):
             # the service did not command this: a pilot, a ground station, a failsafe, a reboot.
             # Seen just after the link came back (heartbeats of the outage arrive first), it is
             # most likely the vehicle's failsafe for the service's own lost link.
@@ -556,6 +593,12 @@ class VehicleControl:
         watching; the mission stays running in the journal and a restart resumes it."""
         if self.mission in (Mission.RUNNING, Mission.PAUSED):
             self._end_of_mission("service shutting down")
+
+    def _commanding(self, vs: VehicleState) -> bool:
+        """The service drives ``vs`` now (or is configuring it to): a change it did not make is an
+        operator's."""
+        return (vs.control == Control.SERVICE and vs.link in (Link.READY, Link.CONFIGURING)
+                and self.mission in (Mission.RUNNING, Mission.PAUSED))
 
     def _operator_takeover(self, vs: VehicleState, reason: str) -> None:
         """A ground station took ``vs`` over: stop commanding it at once (journaled)."""
