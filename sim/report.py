@@ -8,7 +8,8 @@ headings in rad):
   default) with bootstrap 95 % confidence intervals, ``divergent_runs`` (final error > 0.5 x
   the initial range, i.e. 0.5 m in paper-2016, or no estimate), mean final distance to the
   source, ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step, NEES of the estimator
-  against its own covariance, runtime per run, steps to reach 5 % and 2 % of the initial
+  against its own covariance and its chi-square test over runs (``nees_test``:
+  :func:`robustloc.sim.stats.nees_test`), runtime per run, steps to reach 5 % and 2 % of the initial
   range; ``paired``: per checkpoint, the statistics of the per-run error against the
   baseline's in the same run (:func:`robustloc.sim.stats.paired_comparison`: median ratio,
   median difference, win rate with paired bootstrap CIs, Wilcoxon signed-rank p, its Holm
@@ -29,10 +30,10 @@ import platform
 import numpy as np
 
 from robustloc.sim.compare_run import COLUMNS, RunResult
-from robustloc.sim.stats import bootstrap_ci, holm, paired_comparison, steps_to_accuracy, verdict
+from robustloc.sim.stats import bootstrap_ci, chi2_even_quantile, holm, nees_test, paired_comparison, steps_to_accuracy, verdict
 from robustloc.sim.strategies import family
 
-CHI2_2_95 = 5.991464547107979   # 95 % quantile of chi^2 with 2 dof
+CHI2_2_95 = chi2_even_quantile(0.95, 2)   # 95 % quantile of chi^2 with 2 dof, 5.99
 #: significance level of every paired verdict (after Holm's adjustment over the strategies)
 ALPHA = 0.05
 #: accuracy levels of "steps to reach", as fractions of the initial range
@@ -138,6 +139,10 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         entry["nees"] = _num(np.mean(nf)) if nf.size else None
         entry["nees_ci"] = [_num(v) for v in bootstrap_ci(nf, np.mean, rng)]
         entry["nees_inside_95"] = _num(np.mean(nf <= CHI2_2_95)) if nf.size else None
+        test = nees_test(nees, alpha=ALPHA)
+        entry["nees_test"] = {"n": test["n"], "missing": test["missing"], "band": [_num(v) for v in test["band"]],
+                              "p_over": _num(test["p_over"]), "p_under": _num(test["p_under"]), "p": _num(test["p"]),
+                              "verdict": test["verdict"]}
         entry["estimator_failures"] = failures[s]
         entry["estimator_exceptions"] = len(crashes[s])
         entry["estimator_exception_examples"] = crashes[s][:3]
@@ -289,6 +294,14 @@ def _p(v):
     return "–" if v is None else (f"{v:.2g}" if v >= 1e-4 else "< 1e-4")
 
 
+def _nees_cell(t) -> str:
+    """summary.md cell of the chi-square NEES test: verdict, two-sided p, runs with a covariance."""
+    if not t or not t["n"]:
+        return "–"
+    word = t["verdict"] if t["verdict"] == "consistent" else f"**{t['verdict']}**"
+    return f"{word} (p {_p(t['p'])}, n {t['n']})"
+
+
 def _steps(v, steps):
     return f"> {steps}" if v is None else f"{v:.0f}"
 
@@ -313,13 +326,13 @@ def markdown(summary: dict, command: str) -> str:
              (f"Errors in m (initial range {summary['initial_range']:.3g} m). Divergent = final error > "
               f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: bootstrap 95 % CI over runs."), "",
              "| strategy | " + " | ".join(f"median err @{c}" for c in cps) + f" | mean err @{last} | p95 err @{last} "
-             "| divergent | final dist / initial | RMSE/√trCRLB | NEES (2 ideal) | s/run |",
-             "|---|" + "---|" * (len(cps) + 7)]
+             "| divergent | final dist / initial | RMSE/√trCRLB | NEES (2 ideal) | NEES test | s/run |",
+             "|---|" + "---|" * (len(cps) + 8)]
     for s, e in per.items():
         med = [_ci(e["median_error"][c], e["median_error_ci"][c]) for c in cps]
         lines.append(f"| {s} | " + " | ".join(med) + f" | {_f(e['mean_error'][last])} | {_f(e['p95_error'][last])} | "
                      f"{e['divergent_runs']} | {_f(e['final_distance_ratio'], 3)} | {_f(e['crlb_ratio'], 2)} | "
-                     f"{_f(e['nees'], 2)} | {_f(e['runtime_per_run_s'], 3)} |")
+                     f"{_f(e['nees'], 2)} | {_nees_cell(e.get('nees_test'))} | {_f(e['runtime_per_run_s'], 3)} |")
     crashed = [(s, e) for s, e in per.items() if e["estimator_exceptions"]]
     if crashed:
         lines += ["", "**Estimator exceptions** (the run drove on blind after the exception and counts as divergent):", ""]
@@ -396,6 +409,9 @@ def markdown(summary: dict, command: str) -> str:
                    "ratios (which share the noise), not by medians across seeds."), "",
               ("NEES is the estimator's normalised estimation error squared against its own source "
                "covariance at the last step (mean over runs; 2 = consistent; 'inside 95 %' in summary.json). "
+               "NEES test: the sum over the n runs with a covariance is chi² with 2n dof if the covariance is "
+               "right; two-sided p, overconfident / underconfident when p < 0.05 (band of the mean NEES "
+               "in summary.json). "
                "The CRLB is the Gaussian-equivalent bound J = Σ g gᵀ/σ_m² at the true source over the true "
                "positions (σ_m = bound/√3); the bearing noise is bounded-uniform, so ratios near or below 1 are "
                "possible."), ""]

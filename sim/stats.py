@@ -12,13 +12,17 @@ so two strategies are compared *paired*, run by run:
   variance (no continuity correction; scipy.stats.wilcoxon's defaults);
 - :func:`holm`: Holm's step-down adjustment of p-values (family-wise error control);
 - :func:`steps_to_accuracy`: per run, the first step from which the error stays at or below
-  a level to the end of the run.
+  a level to the end of the run;
+- :func:`nees_test`: the chi-square test of an estimator's consistency over runs (the sum of
+  n independent NEES of a d-dimensional estimate is chi^2 with n d degrees of freedom when
+  the claimed covariance is right), two-sided, with the 95 % band of the mean NEES.
 
 A run without an estimate has an infinite error: it ranks as the worst, never as missing.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -179,5 +183,61 @@ def steps_to_accuracy(errors, level: float) -> np.ndarray:
     return np.where(last_above == steps - 1, np.inf, last_above + 2.0)
 
 
-__all__ = ["BOOTSTRAP", "EXACT_MAX", "bootstrap_ci", "holm", "paired_comparison", "paired_ratio",
-           "steps_to_accuracy", "verdict", "wilcoxon_signed_rank"]
+def chi2_even_sf(x: float, dof: int) -> float:
+    """P(X > x) for X ~ chi^2 with an even number ``dof`` of degrees of freedom (exact: the
+    Poisson sum ``sum_{i < dof/2} e^-l l^i / i!`` with ``l = x / 2``)."""
+    if dof < 2 or dof % 2:
+        raise ValueError(f"chi2_even_sf: dof must be a positive even integer, got {dof!r}")
+    if not x > 0.0:
+        return 1.0
+    lam = 0.5 * float(x)
+    i = np.arange(dof // 2)
+    log_factorial = np.concatenate(([0.0], np.cumsum(np.log(np.arange(1, dof // 2)))))
+    logs = -lam + i * math.log(lam) - log_factorial
+    top = float(np.max(logs))
+    return float(min(1.0, math.exp(top) * np.sum(np.exp(logs - top))))
+
+
+@functools.lru_cache(maxsize=256)
+def chi2_even_quantile(q: float, dof: int) -> float:
+    """x with P(X <= x) = q for X ~ chi^2(dof), dof even (bisection on :func:`chi2_even_sf`)."""
+    lo, hi = 0.0, float(dof) + 20.0 * math.sqrt(2.0 * dof) + 50.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if 1.0 - chi2_even_sf(mid, dof) < q:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
+    """Chi-square consistency test of NEES values over independent runs (nan = no covariance,
+    left out and counted). Under a right covariance, ``sum NEES ~ chi^2(n dim)``.
+
+    Keys: ``n`` (finite values), ``missing``, ``mean``, ``band`` (the two-sided 1 - alpha band
+    of the mean NEES for n runs), ``p_over`` = P(sum at least this large) (small: the
+    covariance is too small, overconfident), ``p_under`` = P(sum at most this large),
+    ``p`` (two-sided), ``verdict``: "consistent" | "overconfident" | "underconfident" |
+    "no estimate" (n = 0).
+    """
+    v = np.asarray(nees, dtype=float).ravel()
+    fin = v[np.isfinite(v)]
+    n = int(fin.size)
+    out = {"n": n, "missing": int(v.size - n), "mean": math.nan, "band": (math.nan, math.nan),
+           "p_over": math.nan, "p_under": math.nan, "p": math.nan, "verdict": "no estimate"}
+    if n == 0:
+        return out
+    dof = n * dim
+    total = float(np.sum(fin))
+    p_over = chi2_even_sf(total, dof)
+    p_under = 1.0 - p_over
+    out.update(mean=total / n, band=(chi2_even_quantile(alpha / 2, dof) / n, chi2_even_quantile(1 - alpha / 2, dof) / n),
+               p_over=p_over, p_under=p_under, p=min(1.0, 2.0 * min(p_over, p_under)))
+    out["verdict"] = ("overconfident" if p_over < alpha / 2 else "underconfident" if p_under < alpha / 2
+                      else "consistent")
+    return out
+
+
+__all__ = ["BOOTSTRAP", "EXACT_MAX", "bootstrap_ci", "chi2_even_quantile", "chi2_even_sf", "holm", "nees_test",
+           "paired_comparison", "paired_ratio", "steps_to_accuracy", "verdict", "wilcoxon_signed_rank"]

@@ -55,7 +55,7 @@ def test_summary_json_has_the_documented_keys(small_run):
     assert set(summary["strategies"]) == set(STRATEGIES)
     cps = [str(c) for c in checkpoints(10)]
     for name, entry in summary["strategies"].items():
-        for key in ("median_error", "divergent_runs", "final_distance", "crlb_ratio", "nees"):
+        for key in ("median_error", "divergent_runs", "final_distance", "crlb_ratio", "nees", "nees_test"):
             assert key in entry, (name, key)
         assert list(entry["median_error"]) == cps
         assert 0 <= entry["divergent_runs"] <= 3
