@@ -262,6 +262,11 @@ class RandomWalk:
 #: of the bearing Jacobians is about sigma_bearing / (2 sqrt K) at K bearings)
 RELINEARIZE_MAHALANOBIS = 0.5
 RELINEARIZE_HEADING = 1e-2
+#: ... and when that shift exceeds this fraction of the least range from the linearisation
+#: point to an archived row's position: near the source (a robot that closed in within a few
+#: of the source's standard deviations) the Jacobian of a bearing changes by about
+#: shift / range, far more than the Mahalanobis rule above assumes
+RELINEARIZE_RANGE = 0.05
 #: a new frame starts its bridge at the last frame's estimate unless that estimate is
 #: implausible under the bridge's prior (|eta|^2 above this many times its dimension,
 #: e.g. after a re-solve moved the source far): then at the conditional mean, zero
@@ -357,6 +362,8 @@ class _Frame:
                 self.zpad[1:-1] = (self._root[4:, 4:] @ eta0).reshape(-1, 2)
         #: per pose index: the :func:`_pose_sums` of its rows folded so far
         self.sums = np.zeros((0, 5))
+        #: least range (m) from the linearisation point to a folded row's position
+        self.rho_min = math.inf
 
     def terms(self, a: np.ndarray, jacobian: bool = True):
         """Rows ``a`` (archive rows) at this frame: (jac (ncol, m) or None, residuals
@@ -432,7 +439,9 @@ class _Frame:
         ``J T / (1 + c W)``, ``T = sum rho_i r_i / sigma_i^2`` (its body-frame rows also
         sharing their heading's error: :func:`_pose_information`); the per-pose sums are
         kept, and a pose that gains rows later has its contribution replaced (O(new rows))."""
-        jac, r, _u, c = self.terms(a)
+        jac, r, u, c = self.terms(a)
+        if len(a):
+            self.rho_min = min(self.rho_min, float(np.min(np.hypot(self.src[0] - u[:, 0], self.src[1] - u[:, 1]))))
         sig0 = a[:, 2]
         rho = np.ones(len(r)) if self.loss == "none" else \
             robust_weight(r / np.sqrt(sig0 * sig0 + c), self.loss, self.k)
@@ -564,6 +573,7 @@ class _Chain:
         self.pose = np.zeros(5)                                  # _pose_sums of the anchor pose's rows
         self.built_at = n                                        # rows at the last full build
         self.heading = math.nan                                  # the anchor's heading at the last factor
+        self.rho_min = math.inf                                  # least range to a row at linearisation
 
     @classmethod
     def from_frame(cls, fr: "_Frame") -> "_Chain":
@@ -572,10 +582,12 @@ class _Chain:
         ch = cls(fr.anchor, fr.src, fr.ua, m.T @ h @ m, m.T @ b, fr.loss, fr.k, fr.n)
         if len(fr.sums) > fr.anchor:
             ch.pose = fr.sums[fr.anchor].copy()
+        ch.rho_min = fr.rho_min
         return ch
 
     def holds(self, source, source_cov, loss: str, k: float) -> bool:
-        """True while the source is within RELINEARIZE_MAHALANOBIS of the linearisation point."""
+        """True while the source is within RELINEARIZE_MAHALANOBIS of the linearisation point
+        and within RELINEARIZE_RANGE of the least range to a row."""
         if loss != self.loss or k != self.k or source_cov is None:
             return False
         try:
@@ -583,13 +595,15 @@ class _Chain:
         except np.linalg.LinAlgError:
             return False
         d = np.asarray(source, dtype=float) - self.src
-        return bool(float(d @ info @ d) <= RELINEARIZE_MAHALANOBIS**2)
+        return bool(float(d @ info @ d) <= RELINEARIZE_MAHALANOBIS**2
+                    and math.hypot(d[0], d[1]) <= RELINEARIZE_RANGE * self.rho_min)
 
     def fold(self, a: np.ndarray) -> None:
         """Add rows ``a`` on the anchor pose (all of one pose), with its shared heading
         variance (:meth:`_Frame.fold`'s per-pose information)."""
         dx, dy = self.src[0] - self.ua[0], self.src[1] - self.ua[1]
         rho2 = max(dx * dx + dy * dy, 1e-300)
+        self.rho_min = min(self.rho_min, math.sqrt(rho2))
         g = np.array([-dy / rho2, dx / rho2])
         r = wrap_angle(math.atan2(dy, dx) - a[:, 1])
         sig0 = a[:, 2]

@@ -333,3 +333,30 @@ def test_several_bearings_a_pose_keep_the_batch_covariance_when_odometry_dominat
     for seed in (0, 1):
         snap, best = _streamed(per_pose, seed, frame)
         _within_the_batch(snap, best, gap, label=seed)
+
+
+def test_archive_relinearises_when_the_robot_closes_in_on_the_source(monkeypatch):
+    """A robot that closes in to a few mm of the source (adaptive-d, 10 % outliers, paper
+    geometry): the archived bearings' Jacobians change by about shift / range, so the archive
+    must be relinearised on shifts small against the source's sigma but not against the range
+    (archive.RELINEARIZE_RANGE). Over 4 comparison runs, the lag-5 estimate stays within 0.5
+    batch sigma of the batch optimum on its own records (with the Mahalanobis rule alone, run 1
+    ends 0.94 sigma away with NEES 48 against the batch's 3)."""
+    from robustloc.sim import compare_run
+    from robustloc.sim.scenarios import Case
+
+    made = []
+    real = compare_run.make_estimator
+    monkeypatch.setattr(compare_run, "make_estimator", lambda kind, cfg: made.append(real(kind, cfg)) or made[-1])
+    scn = Case("outliers-10pc", outlier_rate=0.10).scenario
+    gaps, closest = [], []
+    for run in range(4):
+        made.clear()
+        res = compare_run.simulate_run(compare_run.RunSpec(scn, "adaptive-d", "graph", run, 0, scn.steps))
+        est, last = made[0], res.rows[-1]
+        b = batch_optimum(est)
+        d = np.array([last[7], last[8]]) - b.source
+        gaps.append(float(d @ np.linalg.solve(b.source_cov, d)))
+        closest.append(min(row[13] for row in res.rows))
+    assert sorted(closest)[2] < 0.01                  # three of the four closed in to within 1 cm
+    assert max(gaps) < 0.25, gaps                     # within 0.5 batch sigma
