@@ -316,6 +316,20 @@ def predicted_update(joint: np.ndarray, source: np.ndarray, at, sigma: float) ->
     return np.array([[0.5 * (o[i][j] + o[j][i]) for j in range(4)] for i in range(4)])
 
 
+def approach_angle(know: Knowledge) -> float:
+    """The adaptive family's turn (rad) from perpendicular toward the source before it can plan:
+    APPROACH_ANGLE, or less when the mission's remaining path ``L = steps_left * step`` is short
+    against the range ``rho`` to a usable estimate: ``asin(L / rho)``, the straight leg of length
+    L whose bearing sweep is the largest (it ends where the line of sight is perpendicular to
+    it; for L << rho, perpendicular). Approaching a source the mission cannot reach only
+    shortens the baseline."""
+    if know.steps_left is None or not usable_estimate(know):
+        return APPROACH_ANGLE
+    rho = math.hypot(float(know.source[0]) - float(know.current[0]), float(know.source[1]) - float(know.current[1]))
+    reach = know.steps_left * know.step / rho
+    return APPROACH_ANGLE if reach >= math.sin(APPROACH_ANGLE) else math.asin(reach)
+
+
 def _baseline(know: Knowledge, rule: Rule, rng: np.random.Generator | None) -> Decision:
     if rule.name == "random":
         if rng is None:
@@ -345,7 +359,7 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     if know.own_azimuth is None:
         return Decision(wrap_angle(know.heading), math.nan, FALLBACK, "fallback-heading")
     if rule.family == "adaptive" and (know.joint_cov is None or not usable_estimate(know)):
-        return Decision(wrap_angle(know.own_azimuth - math.pi / 2 + APPROACH_ANGLE), math.nan, FALLBACK,
+        return Decision(wrap_angle(know.own_azimuth - math.pi / 2 + approach_angle(know)), math.nan, FALLBACK,
                         "fallback-approach")
     if not usable_estimate(know):
         return Decision(wrap_angle(know.own_azimuth - math.pi / 2), math.nan, FALLBACK, "fallback-perpendicular")

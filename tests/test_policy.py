@@ -87,6 +87,32 @@ def test_fallbacks_before_an_estimate_is_usable():
     assert d.heading == plain.heading
 
 
+def test_the_adaptive_approach_turns_less_when_the_mission_cannot_reach_the_source():
+    """Before it can plan, adaptive-* turns asin(L / rho) from perpendicular toward the source
+    (L = steps_left x step, rho = range to a usable estimate), at most APPROACH_ANGLE: the leg
+    whose bearing sweep is the largest. No known end or no usable estimate: APPROACH_ANGLE."""
+    from robustloc.graphs.policy import APPROACH_ANGLE, approach_angle
+
+    far = np.array([0.01, 10.0])                       # ~10 m ahead of the latest bearing
+    rho = float(np.hypot(*(far - np.array([0.01, 0.0]))))
+    for left, expected in ((120, math.asin(1.2 / rho)), (12, math.asin(0.12 / rho)), (1000, APPROACH_ANGLE),
+                           (None, APPROACH_ANGLE)):
+        k = _know(source=far, steps_left=left)
+        assert approach_angle(k) == pytest.approx(expected, rel=1e-12)
+        d = next_heading(k, "adaptive-d")
+        assert d.mode == "fallback-approach" and d.heading == pytest.approx(1.52 - math.pi / 2 + expected)
+    # the paper's geometry (1 m, 120 steps of 1 cm) keeps the 45 degrees
+    assert approach_angle(_know(steps_left=120)) == APPROACH_ANGLE
+    # an estimate behind the latest bearing says nothing about the range
+    assert approach_angle(_know(source=np.array([0.0, -10.0]), steps_left=12)) == APPROACH_ANGLE
+    # asin(L / rho) is the straight leg of length L with the largest bearing sweep
+    # atan2(L cos t, rho - L sin t), t from perpendicular toward the source (grid of 0.01 deg)
+    t = np.radians(np.arange(0.0, 90.0, 0.01))
+    for reach in (0.05, 0.3, 0.6):
+        sweep = np.arctan2(reach * np.cos(t), 1.0 - reach * np.sin(t))
+        assert t[np.argmax(sweep)] == pytest.approx(math.asin(reach), abs=2e-4)
+
+
 def test_a_planned_decision_carries_the_planners_scored_grid():
     """The decision exposes the grid and the scores the planner computed (no other work):
     the chosen heading is the grid's best where nothing else decides (unguarded, no
