@@ -76,3 +76,14 @@ def test_the_example_grid_file_loads():
 
     grid = load_grid(Path(__file__).resolve().parents[1] / "examples" / "grid.toml")
     assert "far-source" in [s.name for s in grid.scenarios] and "oracle-d" in grid.strategies
+
+
+def test_the_off_paper_grid_loads_every_off_paper_scenario():
+    from pathlib import Path
+
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    grid = load_grid(examples / "grid-off-paper.toml")
+    files = {p.stem for p in (examples / "scenarios" / "off-paper").glob("*.toml")}
+    assert files <= {s.name for s in grid.scenarios} and len(files) == 17
+    near = next(s for s in grid.scenarios if s.name == "near-3")
+    assert near.source == (0.0, 0.03) and near.step == 0.01
