@@ -16,7 +16,7 @@ import numpy as np
 from robustloc.errors import ConfigError, RobustlocError, StorageError
 from robustloc.service.config import PLAN_CPU_LIMIT
 from robustloc.service.intake import MAX_PAYLOAD
-from robustloc.service.vehicles import Control, Link, Mission
+from robustloc.service.vehicles import NOT_READY_COMMANDS, Control, Link, Mission
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
 _MISSION = {"type": "object", "required": ["state", "reason", "steps", "max_steps", "paused_by_operator"],
@@ -44,6 +44,7 @@ REPLY_SCHEMAS = {
                        "mission": {"enum": [s.value for s in Mission]},
                        "vehicles_lost": {"type": "array", "items": {"type": "integer"}},
                        "vehicles_rebooted": {"type": "array", "items": {"type": "integer"}},
+                       "vehicles_not_ready": {"type": "array", "items": {"type": "integer"}},
                        "uptime_s": {"type": "number"}, "last_update_age_s": {"type": ["number", "null"]}},
     },
     "config": {
@@ -209,9 +210,12 @@ class ServiceApi:
         now = self.clock()
         lost = [v for v, vs in self.vehicles.items() if vs.link == Link.LOST]
         rebooted = [v for v, vs in self.vehicles.items() if vs.link == Link.REBOOTED]
-        status = "ok" if worker_alive and not lost and not rebooted else "degraded"
+        # commanded to GUIDED and armed again and again, still not ready (pre-arm checks fail)
+        not_ready = [v for v, vs in self.vehicles.items() if vs.link == Link.CONFIGURING
+                     and vs.control == Control.SERVICE and vs.configure_commands >= NOT_READY_COMMANDS]
+        status = "ok" if worker_alive and not lost and not rebooted and not not_ready else "degraded"
         return {"status": status, "worker_alive": worker_alive, "mission": self.mission,
-                "vehicles_lost": lost, "vehicles_rebooted": rebooted,
+                "vehicles_lost": lost, "vehicles_rebooted": rebooted, "vehicles_not_ready": not_ready,
                 "vehicles_paused_by_operator": [v for v, vs in self.vehicles.items() if vs.control == Control.OPERATOR],
                 "paused_by_operator": self.counters.get("vehicle.paused_by_operator", 0), "uptime_s": round(now - self.started_wall, 3),
                 "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),

@@ -73,6 +73,10 @@ REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered bur
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
+#: GUIDED / arm commands (one per ``command_retry``) a vehicle may take without becoming
+#: ready before health says so (``vehicles_not_ready``): its pre-arm checks fail, or it
+#: ignores the commands
+NOT_READY_COMMANDS = 5
 #: other system ids remembered per vehicle key (a vehicle with another SYSID_THISMAV, a bridge's mix-up)
 MAX_OTHER_SYSTEMS = 8
 #: two vehicles' EKF origins further apart than this (m) put their local frames apart
@@ -134,6 +138,9 @@ class VehicleState:
     mode: int | None = None
     armed: bool = False
     last_command_wall: float = -math.inf
+    #: GUIDED / arm commands sent since the vehicle was last ready (health: NOT_READY_COMMANDS)
+    configure_commands: int = 0
+    status_text: str = ""   # the autopilot's latest STATUSTEXT (at most 50 characters)
     telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
     yaw: float = 0.0
     registered: bool = False
@@ -243,6 +250,8 @@ class VehicleState:
             "poses": len(self.pose_times) if self.pose_times is not None else 0,
             "origin": None if self.origin is None else list(self.origin),
             "other_systems": sorted(self.other_systems),
+            "configure_commands": self.configure_commands,
+            "status_text": self.status_text,
         }
 
 
@@ -306,6 +315,7 @@ class VehicleControl:
                         self._check_unix_bearing(vs, b, now)
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
+            vs.status_text = tm.text   # e.g. ArduPilot's "PreArm: ..." while it refuses to arm
 
     def handle_other_station(self, vehicle: int, msg: Any) -> None:
         """A message another node (not the service) sent to ``vehicle`` on its command key:
@@ -513,6 +523,7 @@ class VehicleControl:
             return   # until a telemetry sample in order (:meth:`handle_mavlink`)
         if vs.mode == GUIDED and vs.armed and vs.control == Control.SERVICE:
             vs.link, vs.ready_wall, vs.commanded = Link.READY, now, True
+            vs.configure_commands = 0
             log.info("vehicle %d ready (GUIDED, armed)", vs.vehicle)
             if self.mission == Mission.RUNNING:
                 self._resume_vehicle(vs, now)
@@ -522,6 +533,7 @@ class VehicleControl:
         if now - vs.last_command_wall < self.config.command_retry:
             return
         vs.last_command_wall = now
+        vs.configure_commands += 1
         if vs.mode != GUIDED:
             self.counters["command.set_mode"] += 1
             self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, SetMode(GUIDED)))
@@ -619,7 +631,7 @@ class VehicleControl:
                             vehicle=vs.vehicle)
         if vs.link == Link.READY:
             vs.link = Link.CONFIGURING
-        vs.last_command_wall = -math.inf
+        vs.last_command_wall, vs.configure_commands = -math.inf, 0
         if vs.link == Link.CONFIGURING:
             self._configure(vs, now)
 

@@ -36,6 +36,7 @@ class PrearmFailingRover:
     def __init__(self, session) -> None:
         self.link = MavlinkLink(session, 1, side="vehicle", source_system=1, source_component=1)
         self.mode, self.armed = int(Mode.INITIALISING), False
+        self.allow_arm = False   # set from the test: its pre-arm checks pass
         self.commands: list[tuple[float, int, float]] = []   # (monotonic, command, param2) from the service
         self.t0 = time.monotonic()
         self._stop = threading.Event()
@@ -67,8 +68,11 @@ class PrearmFailingRover:
             result = M.MAV_RESULT_TEMPORARILY_REJECTED
         elif msg.command == M.MAV_CMD_DO_SET_MODE:
             self.mode, result = int(msg.param2), M.MAV_RESULT_ACCEPTED
+        elif msg.command == M.MAV_CMD_COMPONENT_ARM_DISARM and self.allow_arm:
+            self.armed, result = msg.param1 == 1, M.MAV_RESULT_ACCEPTED
         elif msg.command == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            result = M.MAV_RESULT_FAILED   # "PreArm: ..."
+            result = M.MAV_RESULT_FAILED
+            self.link.send(self.link.mav.statustext_encode(M.MAV_SEVERITY_CRITICAL, b"PreArm: Throttle below failsafe"))
         else:
             result = M.MAV_RESULT_UNSUPPORTED
         self.link.send(self.link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
@@ -114,6 +118,36 @@ def test_an_operator_who_takes_a_vehicle_the_service_cannot_arm_keeps_it(tmp_pat
                 assert wait_until(lambda: rover.mode == GUIDED, 5)
                 assert (M.MAV_CMD_DO_SET_MODE, float(GUIDED)) in [(c, p) for _t, c, p in
                                                                    rover.mode_or_arm_commands(back)]
+            finally:
+                rover.close()
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_vehicle_that_keeps_refusing_to_arm_makes_health_degraded_and_says_why(tmp_path):
+    """Health is not "ok" while the service commands a vehicle that never becomes ready:
+    after NOT_READY_COMMANDS commands it is listed in vehicles_not_ready, and
+    service/state shows the autopilot's own reason (its STATUSTEXT); once it arms, ok."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=10, candidates=36, command_retry=0.2,
+                           journal=str(tmp_path / "j.db"))
+    health_key = keys.service_queryable("robustloc", "health")
+    try:
+        with Service(config, session=pair.a) as svc:
+            rover = PrearmFailingRover(pair.b)
+            try:
+                assert wait_until(lambda: rover.mode == GUIDED, 10), rover.commands
+                assert wait_until(lambda: query_json(pair.b, health_key)["vehicles_not_ready"] == [1], 10)
+                health = query_json(pair.b, health_key)
+                assert health["status"] == "degraded" and health["vehicles_lost"] == []
+                state = query_json(pair.b, keys.service_queryable("robustloc", "state"))
+                vehicle = state["vehicles"]["1"]
+                assert vehicle["status_text"] == "PreArm: Throttle below failsafe"
+                assert vehicle["configure_commands"] >= 5 and vehicle["link"] == "configuring"
+                rover.allow_arm = True   # the operator fixed the throttle: the next retry arms it
+                assert wait_until(lambda: query_json(pair.b, health_key)["status"] == "ok", 10)
+                assert rover.armed and query_json(pair.b, health_key)["vehicles_not_ready"] == []
             finally:
                 rover.close()
     finally:
