@@ -645,7 +645,8 @@ def subscribe(view: FoxgloveView, session: Any, prefix: str, service: bool = Tru
 def health_text(h: dict[str, Any]) -> tuple[str, str]:
     """(level, text) of a ``service/health`` reply: "info" when ok, "warning" when degraded."""
     text = (f"service {h.get('status')}: mission {h.get('mission')}, vehicles lost {h.get('vehicles_lost')}, "
-            f"rebooted {h.get('vehicles_rebooted')}, worker {'alive' if h.get('worker_alive') else 'STUCK'}")
+            f"rebooted {h.get('vehicles_rebooted')}, not ready {h.get('vehicles_not_ready', [])}, "
+            f"worker {'alive' if h.get('worker_alive') else 'STUCK'}")
     return ("info" if h.get("status") == "ok" else "warning"), text
 
 
