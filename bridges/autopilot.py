@@ -129,20 +129,29 @@ TAKEOVER_COMMANDS = frozenset((
     M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_CMD_COMPONENT_ARM_DISARM))
 
 
-#: messages by which a ground station drives a vehicle itself: a position, a mode, its sticks
-_TAKEOVER_MESSAGES = frozenset(("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "SET_MODE",
-                                "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE"))
+#: messages by which a ground station drives a vehicle itself: a position, a mode (RC
+#: overrides that carry a value: :func:`_overrides`). Not MANUAL_CONTROL: a ground station
+#: with a joystick streams it all the time, and Rover ignores sticks in GUIDED (a stick
+#: mode switch shows in the heartbeat)
+_TAKEOVER_MESSAGES = frozenset(("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "SET_MODE"))
+
+
+def _overrides(msg: Any) -> bool:
+    """An RC_CHANNELS_OVERRIDE that sets a channel: channels 1-8 carry a value unless 0
+    (release) or UINT16_MAX (ignore); 9-18 unless 0, UINT16_MAX - 1 or UINT16_MAX."""
+    low = any(getattr(msg, f"chan{i}_raw", 0) not in (0, 65535) for i in range(1, 9))
+    return low or any(getattr(msg, f"chan{i}_raw", 0) not in (0, 65534, 65535) for i in range(9, 19))
 
 
 def takeover_by(msg: Any, vehicle: int) -> str | None:
     """What a ground station's message does to ``vehicle`` if it takes it over (a position
-    target, a mode, sticks or RC override, a :data:`TAKEOVER_COMMANDS` command, a guided
+    target, a mode, an RC override with a value, a :data:`TAKEOVER_COMMANDS` command, a guided
     MISSION_ITEM with current = 2), else None (heartbeats, parameter and stream requests)."""
     target = getattr(msg, "target_system", getattr(msg, "target", None))
     if target not in (vehicle, 0):
         return None
     kind = msg.get_type()
-    if kind in _TAKEOVER_MESSAGES:
+    if kind in _TAKEOVER_MESSAGES or (kind == "RC_CHANNELS_OVERRIDE" and _overrides(msg)):
         return kind
     if kind in ("COMMAND_LONG", "COMMAND_INT") and msg.command in TAKEOVER_COMMANDS:
         return f"{kind} {msg.command}"

@@ -713,7 +713,8 @@ class BearingArchive:
         left the window are linearised, and the last build's deviations).
 
         Without ``force``, and while the source and the anchor stay within
-        RELINEARIZE_MAHALANOBIS of their linearisation points, the factor is carried
+        RELINEARIZE_MAHALANOBIS of their linearisation points (and the source's shift within
+        RELINEARIZE_RANGE of the least range to a row), the factor is carried
         along the walk (:class:`_Chain`: O(1) an anchor step, O(new rows)); otherwise,
         when a row falls before the carried anchor, or after half again as many rows as at
         the last full build (REBUILD_GROWTH), the full build below runs (O(K)).

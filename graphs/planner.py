@@ -408,8 +408,7 @@ except ImportError:  # pragma: no cover - a source tree not installed with pip
 
 def kernel_loaded() -> bool:
     """Whether the compiled kernel (graphs/_plankernel.c, built by pip) plans; without it
-    the numpy path makes the same decisions, several times slower (an expected-family
-    comparison run about 3x)."""
+    the numpy path makes the same decisions, several times slower."""
     return _kernel is not None
 
 

@@ -17,7 +17,7 @@ Rule names (:func:`parse_rule`), accepted alike by ``compare --strategies``,
   over sigma points of the robot-source relative position; never guarded:
   graphs.planner.expected_scores) or ``adaptive`` (the expected leg, grown to the steps
   left in the mission as the range is resolved and scored in blocks,
-  graphs.planner.adaptive_leg; before it can plan it approaches at APPROACH_ANGLE; never
+  graphs.planner.adaptive_leg; before it can plan it approaches at :func:`approach_angle`; never
   guarded), and name ``d``, ``cond``, ``e`` or ``a`` (graphs.criteria). A rule name fixes
   the horizon (the adaptive family's from the estimate and ``Knowledge.steps_left``).
 - ``paper-uncertainty-d``: the paper's rule as published (§3.2, eq. 15): O1 of U with

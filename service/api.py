@@ -211,8 +211,9 @@ class ServiceApi:
         lost = [v for v, vs in self.vehicles.items() if vs.link == Link.LOST]
         rebooted = [v for v, vs in self.vehicles.items() if vs.link == Link.REBOOTED]
         # commanded to GUIDED and armed again and again, still not ready (pre-arm checks fail)
-        not_ready = [v for v, vs in self.vehicles.items() if vs.link == Link.CONFIGURING
-                     and vs.control == Control.SERVICE and vs.configure_commands >= NOT_READY_COMMANDS]
+        not_ready = [v for v, vs in self.vehicles.items() if self.mission == Mission.RUNNING
+                     and vs.link == Link.CONFIGURING and vs.control == Control.SERVICE
+                     and vs.configure_commands >= NOT_READY_COMMANDS]
         status = "ok" if worker_alive and not lost and not rebooted and not not_ready else "degraded"
         return {"status": status, "worker_alive": worker_alive, "mission": self.mission,
                 "vehicles_lost": lost, "vehicles_rebooted": rebooted, "vehicles_not_ready": not_ready,

@@ -348,7 +348,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             heard = None if vs.hb_wall is None else max(vs.hb_wall, self.heard.get(vs.vehicle, -math.inf))
             if heard is not None and vs.link not in (Link.LOST, Link.REBOOTED) and \
                     now - heard > self.config.heartbeat_timeout:
-                vs.link = Link.LOST
+                vs.link, vs.configure_commands = Link.LOST, 0
                 self.counters["vehicle.heartbeat_lost"] += 1
                 self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - heard:.1f} s: "
                                        "commanding stopped")

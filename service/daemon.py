@@ -26,6 +26,7 @@ import logging
 import math
 import os
 import queue
+import re
 import sys
 import threading
 import time
@@ -352,14 +353,14 @@ class Service:
         an error reply, counted); no reply before the first sample."""
         latest = self._latest.get(topic, {})
         want = query.parameters.get("vehicle") if topic == "plan" else None
-        if want is not None and (not want.isdigit() or int(want) not in self.config.vehicles):
-            why = (f"vehicle={want!r} names no vehicle of this service "
+        if want is not None and not (re.fullmatch(r"[0-9]{1,3}", want) and int(want) in self.config.vehicles):
+            why = (f"vehicle={want[:32]!r}{'...' if len(want) > 32 else ''} names no vehicle of this service "
                    f"(vehicles: {', '.join(map(str, self.config.vehicles))})")
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
             self._enqueue(("refused", "get", why))   # counted by the worker, which owns the counters
             return
         for slot, payload in latest.items():
-            if want is None or want == str(slot):
+            if want is None or int(want) == slot:
                 query.reply(key, payload)
 
     # -- callbacks (enqueue only) ----------------------------------------------------------

@@ -403,11 +403,12 @@ class VehicleControl:
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed
-        # the service only ever asks for GUIDED and for arming (its on_complete action comes
-        # after the mission): a change to another mode, or a disarm, is someone else's, also
-        # while it is still configuring the vehicle (a ground station taking a vehicle whose
-        # arming keeps failing); leaving INITIALISING is the autopilot's own boot
-        uncommanded = before is not None and before[0] != autopilot.Mode.INITIALISING and (
+        # while a mission runs the service only asks for GUIDED and for arming (its on_complete
+        # action ends the mission and leaves the vehicle to be configured again): a change to
+        # another mode, or a disarm, is someone else's, also while it is still configuring the
+        # vehicle (a ground station taking a vehicle whose arming keeps failing); entering or
+        # leaving INITIALISING is the autopilot's own (re)boot, which its clock tells
+        uncommanded = before is not None and autopilot.Mode.INITIALISING not in (before[0], vs.mode) and (
             (vs.mode != before[0] and vs.mode != GUIDED) or (before[1] and not vs.armed))
         if vs.link in (Link.WAITING, Link.LOST):
             back = vs.link == Link.LOST
@@ -597,6 +598,8 @@ class VehicleControl:
                 self.counters[f"command.on_complete_{action}"] += 1
                 log.info("vehicle %d: %s (%s)", vs.vehicle, action, reason)
                 self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd))
+                # its own command, not an operator's: a restarted mission configures it again
+                vs.link = Link.CONFIGURING
         self.out.commands_sent()
 
     def shutdown(self) -> None:

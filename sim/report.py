@@ -413,7 +413,8 @@ def markdown(summary: dict, command: str) -> str:
                "covariance at the last step (mean over runs; 2 = consistent; 'inside 95 %' in summary.json). "
                "NEES test: the sum over the n runs with a covariance is chi² with 2n dof if the covariance is "
                "right; two-sided p, overconfident / underconfident when p < 0.05 (band of the mean NEES "
-               "in summary.json). "
+               "in summary.json); each strategy's test at 5 % on its own, not adjusted across strategies, "
+               "so about one in twenty consistent estimators is flagged by chance. "
                "The CRLB is the Gaussian-equivalent bound J = Σ g gᵀ/σ_m² at the true source over the true "
                "positions (σ_m = bound/√3); the bearing noise is bounded-uniform, so ratios near or below 1 are "
                "possible."), ""]

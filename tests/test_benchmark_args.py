@@ -13,7 +13,7 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 @pytest.mark.parametrize("args", [["--steps", "30"], ["--runs", "0"]])
 def test_fig1b_refuses_a_run_without_its_checkpoints(args):
-    # the figure's checkpoints are steps 40, 80 and the last: fewer steps used to end in an IndexError
+    # the figure's checkpoints are steps 40, 80 and the last: fewer steps have no 80th step to show
     p = subprocess.run([sys.executable, str(BENCHMARKS / "fig1b.py"), *args], capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 2 and p.stdout == ""

@@ -216,12 +216,14 @@ def test_odd_gets_and_misdirected_requests_get_an_error_and_change_nothing(tmp_p
         with Service(config, session=pair.a) as svc:
             events = svc.core.journal.appended
             plan = keys.plan("robustloc")
-            for selector in (f"{plan}?vehicle=abc", f"{plan}?vehicle=999", f"{plan}?vehicle=-1", f"{plan}?vehicle="):
+            for selector in (f"{plan}?vehicle=abc", f"{plan}?vehicle=999", f"{plan}?vehicle=-1", f"{plan}?vehicle=",
+                             f"{plan}?vehicle=\u00b2", f"{plan}?vehicle=0001", f"{plan}?vehicle={'9' * 5000}"):
                 replies = list(pair.b.get(selector, timeout=5.0))
                 assert len(replies) == 1 and replies[0].ok is None, selector
                 error = json.loads(replies[0].err.payload.to_bytes())
                 assert error["ok"] is False and "names no vehicle" in error["error"] and "\n" not in error["error"]
-            assert wait_until(lambda: svc.core.counters["rejected.get"] == 4, 5)
+                assert len(error["error"]) < 200, selector   # a long parameter is not echoed whole
+            assert wait_until(lambda: svc.core.counters["rejected.get"] == 7, 5)
             # a configured vehicle with no plan yet: no reply, as before the first sample
             assert list(pair.b.get(f"{plan}?vehicle=2", timeout=2.0)) == []
             mission = keys.service_queryable("robustloc", "mission")
@@ -325,3 +327,70 @@ def test_a_second_ground_station_on_the_zenoh_link_driving_the_rover_pauses_it(t
     finally:
         pair.b.close()
         pair.a.close()
+
+
+def test_the_services_own_end_of_mission_hold_is_not_an_operator_when_the_mission_restarts(tmp_path):
+    """stop sends the on_complete HOLD; the vehicle reports it; a new start configures the
+    vehicle again (GUIDED) instead of taking that HOLD for an operator's."""
+    from test_faults_reboot import Rovers
+
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        core, vs = rig.core, rig.core.vehicles[1]
+        for _ in range(3):
+            rig.step(1)
+        core.mission_command("stop")
+        rig.now += 1.0
+        rig.heartbeat(1, mode=int(HOLD), armed=True)   # the service's own on_complete action
+        sent = len(rig.out.sent)
+        core.mission_command("start")
+        rig.now += 1.0
+        rig.heartbeat(1, mode=int(HOLD), armed=True)
+        core.tick(rig.now)
+        assert vs.control == "service" and core.counters["vehicle.paused_by_operator"] == 0
+        modes = [m for _v, m in rig.out.sent[sent:] if m.get_type() == "COMMAND_LONG"
+                 and m.command == M.MAV_CMD_DO_SET_MODE and m.param2 == GUIDED]
+        assert modes, "the restarted mission did not ask for GUIDED again"
+    finally:
+        rig.journal.close()
+
+
+def test_a_reboot_while_the_service_configures_a_vehicle_is_not_an_operator(tmp_path):
+    """Entering INITIALISING (a power cycle to clear a failing pre-arm check) is the
+    autopilot's own boot, not a ground station taking the vehicle."""
+    from test_faults_reboot import Rovers
+
+    class Disarmed(Rovers):   # its first heartbeat already GUIDED but disarmed: it never arms
+        def heartbeat(self, v, mode=GUIDED, armed=False):
+            super().heartbeat(v, mode, armed)
+
+    rig = Disarmed(tmp_path, vehicles=(1,))
+    try:
+        core, vs = rig.core, rig.core.vehicles[1]
+        rig.position(1)
+        for _ in range(3):   # GUIDED but disarmed: the service keeps asking to arm
+            rig.now += 1.5
+            rig.heartbeat(1, mode=GUIDED, armed=False)
+            rig.position(1)
+            core.tick(rig.now)
+        assert vs.link == "configuring" and core.counters["command.arm"] >= 2
+        rig.now += 1.0
+        rig.heartbeat(1, mode=int(Mode.INITIALISING), armed=False)
+        rig.now += 0.5
+        rig.heartbeat(1, mode=int(Mode.MANUAL), armed=False)
+        assert vs.control == "service" and core.counters["vehicle.paused_by_operator"] == 0
+    finally:
+        rig.journal.close()
+
+
+def test_stick_and_rc_release_traffic_is_not_a_takeover_but_an_rc_override_is():
+    """A ground station with a joystick streams MANUAL_CONTROL; RC_CHANNELS_OVERRIDE with
+    every channel 0 (release) or UINT16_MAX (ignore) drives nothing."""
+    mav = M.MAVLink(None, 250, 190)
+    assert autopilot.takeover_by(mav.manual_control_encode(1, 0, 0, 500, 0, 0), 1) is None
+    assert autopilot.takeover_by(mav.rc_channels_override_encode(1, 1, *([0] * 8)), 1) is None
+    assert autopilot.takeover_by(mav.rc_channels_override_encode(1, 1, *([65535] * 8)), 1) is None
+    assert autopilot.takeover_by(mav.rc_channels_override_encode(1, 1, *([65535] * 8), *([65534] * 10)), 1) is None
+    drive = mav.rc_channels_override_encode(1, 1, 1500, *([65535] * 7))
+    assert autopilot.takeover_by(drive, 1) == "RC_CHANNELS_OVERRIDE"
+    assert autopilot.takeover_by(drive, 2) is None   # addressed to another vehicle

@@ -128,7 +128,7 @@ def test_nees_test_size_under_the_null_and_power_against_a_wrong_covariance():
     verdicts = [nees_test(nees_of(1.0))["verdict"] for _ in range(800)]
     assert 20 <= sum(v != "consistent" for v in verdicts) <= 62
     # a covariance claiming a third of the true variance (or 3x it) is found in ~96 % of the sets of
-    # 12 runs (sum NEES = chi^2(24) / 3 against the band [12.4, 39.4]: P(chi^2(24) > 13.1) = 0.96)
+    # 12 runs (sum NEES = 3 chi^2(24) against the band [12.4, 39.4]: P(chi^2(24) > 13.1) = 0.96)
     assert np.mean([nees_test(nees_of(1 / 3))["verdict"] == "overconfident" for _ in range(200)]) > 0.9
     assert np.mean([nees_test(nees_of(3.0))["verdict"] == "underconfident" for _ in range(200)]) > 0.9
 
