@@ -102,12 +102,16 @@ def test_an_operator_who_takes_a_vehicle_the_service_cannot_arm_keeps_it(tmp_pat
                 assert svc.core.vehicles[1].control == "service"
                 rover.mode = int(HOLD)   # the operator, while the service keeps trying to arm
                 rover.heartbeat()
-                took = time.monotonic()
                 assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 5)
-                while time.monotonic() - took < STANDS:   # HOLD stands: no mode, no arm from the service
-                    assert rover.mode == HOLD
+                # counted by the service once it saw the HOLD (a retry it sent just before may
+                # still be on the wire): none after it, and the HOLD stands
+                c = svc.core.counters
+                sent = c["command.arm"], c["command.set_mode"]
+                took = time.monotonic()
+                while time.monotonic() - took < STANDS:
+                    assert rover.mode == HOLD and (c["command.arm"], c["command.set_mode"]) == sent
                     time.sleep(0.05)
-                assert rover.mode_or_arm_commands(took) == []
+                assert rover.mode_or_arm_commands(took + 0.5) == []
                 health = query_json(pair.b, keys.service_queryable("robustloc", "health"))
                 assert health["vehicles_paused_by_operator"] == [1]
                 # the explicit resume hands it back: the service asks for GUIDED again
