@@ -9,8 +9,10 @@ Threads (STYLE §1: the only module with sessions, threads and an event loop):
 
 Queryables under ``<prefix>/service/``: ``state`` and ``health`` are answered from the
 callback with a snapshot the worker refreshes (no GTSAM); ``config`` and ``mission``
-with a payload are handed to the worker and answered by it. Every reply carries its
-queryable's own key, so ``get <prefix>/**`` returns each under its name. ``estimate``,
+with a payload are handed to the worker and answered by it; a payload under a wildcard
+key expression is refused by every queryable it reaches (a write needs the exact key).
+Every reply carries its queryable's own key, so ``get <prefix>/**`` returns each under
+its name. ``estimate``,
 ``plan`` and ``diagnostics`` are advanced publishers with a cache (a late
 AdvancedSubscriber gets the latest at once) and queryables (a plain get returns the
 latest). A liveliness token ``<prefix>/liveliness/service`` announces the service.
@@ -41,7 +43,7 @@ from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
-from robustloc.errors import ConfigError, RobustlocError, StorageError
+from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.heap import pin_mmap_threshold
@@ -132,6 +134,8 @@ class Service:
         self.publishers: dict[str, Any] = {}
         self._subs: list[Any] = []
         self._queryables: list[Any] = []
+        #: every key the service answers gets on, in declaration order (see _refused_wildcard_write)
+        self._query_keys: list[zenoh.KeyExpr] = []
         self._token = None
         self._queue: queue.Queue = queue.Queue(maxsize=MAX_QUEUE)
         self._stop = threading.Event()
@@ -191,8 +195,7 @@ class Service:
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
                 recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True))
             for name in keys.SERVICE_QUERYABLES:
-                self._queryables.append(self.session.declare_queryable(
-                    keys.service_queryable(p, name), lambda q, name=name: self._on_query(name, q)))
+                self._declare_queryable(keys.service_queryable(p, name), lambda q, name=name: self._on_query(name, q))
             self._token = self.session.liveliness().declare_token(keys.liveliness_service(p))
         except BaseException:
             self._teardown()
@@ -231,7 +234,7 @@ class Service:
                 q.undeclare()
             except zenoh.ZError:
                 pass
-        self._queryables, self._subs = [], []
+        self._queryables, self._subs, self._query_keys = [], [], []
         if self._token is not None:
             try:
                 self._token.undeclare()
@@ -337,8 +340,38 @@ class Service:
         self.publishers[topic] = zenoh.ext.declare_advanced_publisher(
             self.session, key, cache=zenoh.ext.CacheConfig(depth), publisher_detection=True,
             sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None))
+        self._declare_queryable(key, lambda q, topic=topic, key=key: self._on_latest(topic, key, q))
+
+    def _declare_queryable(self, key: str, handler: Any) -> None:
+        """A queryable on ``key`` whose ``handler(query)`` sees only the gets it may answer:
+        a write under a wildcard is refused first (:meth:`_refused_wildcard_write`)."""
+        self._query_keys.append(zenoh.KeyExpr(key))
         self._queryables.append(self.session.declare_queryable(
-            key, lambda q, topic=topic, key=key: self._on_latest(topic, key, q)))
+            key, lambda q: None if self._refused_wildcard_write(key, q) else handler(q)))
+
+    def _refused_wildcard_write(self, key: str, query: zenoh.Query) -> bool:
+        """True if ``query`` is a write (it carries a payload) whose key expression is not
+        exactly ``key``: then it is refused here, in every queryable it reached, and none
+        acts on it. The first of the service's queryables it reaches (in declaration order)
+        replies the one error and counts it (``rejected.get``), the others stay silent, so
+        one get is one refusal however many queryables its wildcard covers."""
+        payload = query.payload
+        if payload is None or not payload.to_bytes():
+            return False
+        asked = query.key_expr
+        if str(asked) == key:
+            return False
+        first = next((k for k in self._query_keys if k.intersects(asked)), None)
+        if first is not None and str(first) == key:
+            shown = str(asked)
+            shown = shown if len(shown) <= 64 else shown[:64] + "..."
+            why = str(InputError(f"a get with a payload is a write and needs one queryable's exact key "
+                                 f"(such as {keys.service_queryable(self.config.prefix, 'mission')}), "
+                                 f"not {shown!r}: nothing done"))
+            query.reply_err(json.dumps({"ok": False, "error": why}).encode())
+            self._enqueue(("refused", "get", why))   # counted by the worker, which owns the counters
+        query.drop()
+        return True
 
     def remember(self, topic: str, payload: bytes) -> None:
         """Keep ``payload`` as the latest of ``topic`` (per vehicle for plans)."""

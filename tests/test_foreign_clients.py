@@ -246,6 +246,46 @@ def test_odd_gets_and_misdirected_requests_get_an_error_and_change_nothing(tmp_p
         pair.a.close()
 
 
+def test_a_write_under_a_wildcard_changes_nothing_and_is_one_counted_refusal(tmp_path):
+    """A get with a payload acts only on the queryable whose key it names exactly: under a
+    wildcard it pauses no mission and changes no config, gets one error reply and counts
+    one refusal, however many queryables the wildcard covers; reads are as before."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=True)
+    service_keys = sorted(keys.service_queryable("robustloc", n) for n in keys.SERVICE_QUERYABLES)
+    try:
+        with Service(config, session=pair.a) as svc:
+            assert wait_until(lambda: svc.snapshot().get("mission", {}).get("state") == "running", 5)
+            events = svc.core.journal.appended
+            writes = [("robustloc/service/*", {"command": "pause"}), ("robustloc/**", {"command": "stop"}),
+                      ("**", {"candidates": 90}), ("robustloc/*/mission", {"command": "pause"}),
+                      ("robustloc/service/mission/**", {"command": "stop"}),
+                      ("robustloc/service/con$*", {"criterion": "random"})]
+            for n, (selector, body) in enumerate(writes, start=1):
+                replies = list(pair.b.get(selector, payload=json.dumps(body).encode(), timeout=5.0))
+                assert len(replies) == 1 and replies[0].ok is None, (selector, replies)
+                error = json.loads(replies[0].err.payload.to_bytes())
+                assert error["ok"] is False and "\n" not in error["error"], selector
+                assert "exact key" in error["error"] and repr(selector) in error["error"], error
+                assert wait_until(lambda n=n: svc.core.counters["rejected.get"] == n, 5), (selector, svc.core.counters)
+            assert svc.core.mission == "running" and svc.core.config == config
+            assert svc.core.journal.appended == events
+            assert all(svc.core.counters[f"rejected.{k}"] == 0 for k in ("config", "mission", "state", "health"))
+            assert [r["key"] for r in svc.core.rejections] == ["get"] * len(writes)
+            assert "exact key" in svc.core.rejections[-1]["reason"]
+            # reads under a wildcard answer as before: each queryable once, under its own key
+            everything = {str(r.ok.key_expr) for r in pair.b.get("robustloc/**", timeout=5.0) if r.ok}
+            assert service_keys == sorted(k for k in everything if "/service/" in k)
+            assert len(list(pair.b.get("robustloc/service/*", timeout=5.0))) == len(service_keys)
+            # the exact key still writes
+            reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})
+            assert reply["ok"] is True and reply["mission"]["state"] == "paused"
+            assert svc.core.mission == "paused" and svc.core.counters["rejected.get"] == len(writes)
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
 def test_a_burst_of_bearings_does_not_lose_the_vehicles_heartbeat(tmp_path):
     """10 000 bearings as fast as a BLOCK publisher on a peer of its own puts them: the
     vehicle's heartbeats wait behind them in the input queue, but the link's liveness is
