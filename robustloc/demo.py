@@ -21,13 +21,15 @@ import argparse
 import json
 import logging
 import math
+import signal
 import socket
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 from tqdm import tqdm
@@ -256,7 +258,28 @@ def register(sub: Any) -> None:
     d.set_defaults(func=run_demo)
 
 
+@contextmanager
+def sigterm_as_ctrl_c() -> Iterator[None]:
+    """Within the block SIGTERM raises KeyboardInterrupt, as Ctrl-C does, so a demo stopped
+    by a supervisor (``kill``, ``timeout``, systemd) unwinds the same way: the service
+    stops, the sessions close and the Foxglove recording gets its summary and footer.
+    Only the main thread can take signals; elsewhere nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run_demo(args: argparse.Namespace) -> int:
+    with sigterm_as_ctrl_c():
+        return _run_demo(args)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
     steps = args.steps if args.max_steps is None else args.max_steps   # --max-steps: serve's name for it
     if steps < 1:
         raise ConfigError(f"--steps must be a positive integer, got {steps}")

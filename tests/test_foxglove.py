@@ -25,6 +25,7 @@ import pytest
 from conftest import free_port, query_json, wait_until
 from mcap.reader import make_reader
 from test_service import PAPER, Mission
+from test_sim_mavproxy import Lines
 
 pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")
@@ -490,3 +491,70 @@ def test_demo_feeds_the_view_the_truth_and_the_camera(tmp_path):
                   fx.vehicle_topic(1, "fix_true"), fx.vehicle_topic(1, "camera")):
         assert counts[topic] > 0, (topic, dict(counts))
     assert counts[fx.vehicle_topic(1, "camera")] >= 4   # a frame at each look
+
+
+def _events(journal: Path, kind: str) -> int:
+    """How many events of ``kind`` a journal holds, read-only beside the service writing it."""
+    import sqlite3
+    try:
+        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
+            return db.execute("SELECT COUNT(*) FROM events WHERE kind=?", (kind,)).fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
+@pytest.mark.parametrize("sig, when", [(signal.SIGTERM, "mission"), (signal.SIGINT, "mission"),
+                                       (signal.SIGTERM, "view stays")])
+def test_demo_stopped_by_a_signal_leaves_a_complete_recording(tmp_path, sig, when):
+    """``robustloc demo --foxglove-record FILE`` stopped by SIGTERM (a supervisor, ``kill``)
+    unwinds as Ctrl-C does, during the mission or while its live view stays up after it:
+    the service stops, and FILE is a whole MCAP (summary, footer, the view's channels)."""
+    record, out = tmp_path / "demo.mcap", tmp_path / "out"
+    steps = "100000" if when == "mission" else "2"
+    cmd = [sys.executable, "-m", "robustloc", "demo", "--quiet", "--steps", steps, "--out", str(out),
+           "--foxglove-record", str(record)] + (["--foxglove", "0"] if when == "view stays" else [])
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = Lines(proc.stdout)
+        if when == "mission":   # a few steps journaled: the mission is under way
+            assert wait_until(lambda: _events(out / "journal.db", "update") >= 3 or proc.poll() is not None, 120, 0.1)
+        else:
+            assert lines.wait_for("the live view stays on", 120), lines.lines
+        assert proc.poll() is None, lines.lines
+        proc.send_signal(sig)
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == (0 if when == "view stays" else 130), (code, lines.lines)
+    assert not any("Traceback" in line for line in lines.lines), lines.lines
+    with record.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {channel.topic for _schema, channel, _message in reader.iter_messages()}
+    assert summary is not None and summary.statistics.message_count > 0
+    assert record.read_bytes().endswith(b"\x89MCAP0\r\n")   # the closing magic: the file was finished
+    assert {fx.SCENE, fx.METRICS, fx.RAW["estimate"]} <= topics, topics
+
+
+def test_serve_and_sim_stop_on_sigterm_as_on_ctrl_c(tmp_path):
+    """``robustloc serve --foxglove-record FILE`` and ``robustloc sim`` stopped by SIGTERM:
+    exit 0 after their orderly stop, and serve's recording is a whole MCAP."""
+    record = tmp_path / "serve.mcap"
+    proc, first = _serve(tmp_path, f"tcp/127.0.0.1:{free_port()}", "--foxglove-record", str(record))
+    assert first.startswith("robustloc serve:"), first
+    _stop(proc)
+    with record.open("rb") as fh:
+        assert make_reader(fh).get_summary() is not None
+    assert record.read_bytes().endswith(b"\x89MCAP0\r\n")
+    sim = subprocess.Popen([sys.executable, "-m", "robustloc", "sim", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = Lines(sim.stdout)
+        assert lines.wait_for("running", 120), lines.lines
+        sim.send_signal(signal.SIGTERM)
+        assert sim.wait(timeout=60) == 0, lines.lines
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+    assert not any("Traceback" in line for line in lines.lines), lines.lines
