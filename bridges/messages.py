@@ -414,7 +414,9 @@ class Diagnostics(_Message):
     """Counters and the most recent rejections of a component.
 
     counters: {name: count}. last_rejections: newest last. component: who reports
-    ("service", "vision-bridge/1", ...). time: s.
+    ("service", "vision-bridge/1", ...). time: s. suppressed: {rejection key: refusals
+    counted since the previous message that had no message of their own} (a flood is
+    coalesced; the counters are exact).
     """
 
     TYPE: ClassVar[str] = "diagnostics"
@@ -423,6 +425,7 @@ class Diagnostics(_Message):
     last_rejections: tuple[Rejection, ...] = ()
     component: str = ""
     time: float = 0.0
+    suppressed: Mapping[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         k = self.TYPE
@@ -447,12 +450,17 @@ class Diagnostics(_Message):
         object.__setattr__(self, "last_rejections", tuple(rejections))
         object.__setattr__(self, "component", _str(self.component, k, "component"))
         object.__setattr__(self, "time", _float(self.time, k, "time"))
+        if not isinstance(self.suppressed, Mapping):
+            raise _fail(k, "suppressed", "must be an object {key: count}")
+        object.__setattr__(
+            self, "suppressed",
+            {_str(n, k, "suppressed key"): _int(v, k, f"suppressed[{n}]") for n, v in self.suppressed.items()})
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "counters": dict(self.counters),
             "last_rejections": [{"key": r.key, "reason": r.reason, "time": r.time} for r in self.last_rejections],
-            "component": self.component, "time": self.time,
+            "component": self.component, "time": self.time, "suppressed": dict(self.suppressed),
         }
 
     @classmethod
@@ -460,7 +468,7 @@ class Diagnostics(_Message):
         k = cls.TYPE
         return cls(
             counters=_require(obj, k, "counters"), last_rejections=obj.get("last_rejections") or (),
-            component=obj.get("component", ""), time=obj.get("time", 0.0),
+            component=obj.get("component", ""), time=obj.get("time", 0.0), suppressed=obj.get("suppressed") or {},
         )
 
 

@@ -44,6 +44,9 @@ from robustloc.service.vehicles import Control, Link, M, Mission, Phase, Vehicle
 log = logging.getLogger(__name__)
 
 MAX_REJECTIONS = 50
+#: s: within a burst, at most one diagnostics message per rejection key this often; the
+#: first refusal of a burst is published at once, the rest carry their count (``suppressed``)
+DIAGNOSTICS_INTERVAL = 0.1
 
 
 class Outputs(Protocol):
@@ -99,6 +102,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
         self.counters: Counter = Counter()
         self.rejections: deque = deque(maxlen=MAX_REJECTIONS)
+        #: see DIAGNOSTICS_INTERVAL (0: a message for every refusal)
+        self.diagnostics_interval = DIAGNOSTICS_INTERVAL
+        self._diagnosed: dict[str, float] = {}   # rejection key -> clock s of its last message
+        self._suppressed: Counter = Counter()     # rejection key -> refusals not published since
         self.mission = Mission.IDLE
         self.mission_reason = ""
         self.snapshot = None
@@ -119,10 +126,27 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             self._set_mission(Mission.RUNNING, "autostart")
 
     def reject(self, key: str, reason: str, publish: bool = True) -> None:
+        """Count a refused input under ``rejected.<key>`` and keep its reason; ``publish``:
+        on diagnostics, at once if ``key`` had no message for ``diagnostics_interval`` s,
+        else coalesced into the next (:meth:`publish_suppressed`)."""
         self.counters[f"rejected.{key}"] += 1
         self.rejections.append({"key": key, "reason": reason, "time": time.time()})
         log.info("rejected %s: %s", key, reason)
-        if publish:
+        if not publish:
+            return
+        now = self.clock()
+        if now - self._diagnosed.get(key, -math.inf) >= self.diagnostics_interval:
+            self._diagnosed[key] = now
+            self.publish_diagnostics()
+        else:
+            self._suppressed[key] += 1
+
+    def publish_suppressed(self) -> None:
+        """Publish the refusals coalesced so far once their key's interval has passed (from
+        :meth:`tick`): the count of each and its newest reason reach diagnostics within
+        ``diagnostics_interval`` s of the burst, however long it lasts."""
+        now = self.clock()
+        if any(now - self._diagnosed.get(k, -math.inf) >= self.diagnostics_interval for k in self._suppressed):
             self.publish_diagnostics()
 
     def diagnostics(self) -> Diagnostics:
@@ -132,11 +156,19 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                 counters[f"estimator.{name}"] = int(getattr(self.est, name))
         for source in self.counter_sources:
             counters.update(source())
-        return Diagnostics(counters=counters, last_rejections=list(self.rejections))
+        return Diagnostics(counters=counters, last_rejections=list(self.rejections), suppressed=dict(self._suppressed))
 
     def publish_diagnostics(self) -> None:
+        """Publish the diagnostics now; it carries (and clears) the coalesced refusals, and
+        starts a new interval for each key whose count it carries."""
+        message = self.diagnostics()
+        if self._suppressed:
+            now = self.clock()
+            for key in self._suppressed:
+                self._diagnosed[key] = now
+            self._suppressed.clear()
         try:
-            self.out.publish("diagnostics", self.diagnostics().to_bytes())
+            self.out.publish("diagnostics", message.to_bytes())
         except RobustlocError as exc:  # never let diagnostics take the worker down
             log.warning("cannot publish diagnostics: %s", exc)
 
@@ -342,8 +374,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
 
     def tick(self, now: float) -> None:
         """Periodic work: heartbeat loss, command retries, arrival and bearing timeouts, the
-        vehicles' EKF origins."""
+        vehicles' EKF origins, the coalesced diagnostics."""
         self.ask_origins(now)
+        if self._suppressed:
+            self.publish_suppressed()
         for vs in self.vehicles.values():
             heard = None if vs.hb_wall is None else max(vs.hb_wall, self.heard.get(vs.vehicle, -math.inf))
             if heard is not None and vs.link not in (Link.LOST, Link.REBOOTED) and \

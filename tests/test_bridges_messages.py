@@ -23,7 +23,7 @@ SAMPLES = [
     Plan(vehicle=1, step=4, heading=1.5, target=(0.02, 0.03, 0.0), criterion="uncertainty-D", score=-2.5, time=3.0),
     Diagnostics(counters={"bearings": 10, "no_blob": 2},
                 last_rejections=(Rejection("robustloc/1/camera", "no_blob", 1.5),), component="vision-bridge/1",
-                time=9.0),
+                time=9.0, suppressed={"bearing": 41}),
     Diagnostics(counters={}),
     Plan(vehicle=2, step=5, heading=-0.5, target=(0.0, 0.01, 0.0), criterion="posterior-d", score=0.5,
          candidates=(-2.0, 0.0, 2.0), candidate_scores=(0.7, None, 0.5)),
@@ -157,3 +157,6 @@ def test_diagnostics_rejection_entries_checked():
     obj["last_rejections"] = ["not an object"]
     with pytest.raises(MessageError, match=r"last_rejections\[0\]"):
         Diagnostics.from_bytes(json.dumps(obj))
+    for bad in ([1], {"bearing": 1.5}, {"bearing": "3"}):
+        with pytest.raises(MessageError, match=r"suppressed"):
+            Diagnostics.from_bytes(json.dumps(dict(json.loads(SAMPLES[5].to_bytes()), suppressed=bad)))

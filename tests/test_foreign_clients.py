@@ -19,8 +19,9 @@ from robustloc.bridges import autopilot, keys
 from robustloc.bridges.autopilot import GUIDED, HOLD, GoTo, Mode
 from robustloc.bridges.geodesy import local_to_geodetic
 from robustloc.bridges.mavlink_link import MavlinkLink
-from robustloc.bridges.messages import Bearing
+from robustloc.bridges.messages import Bearing, Diagnostics
 from robustloc.service.config import ServiceConfig
+from robustloc.service.core import DIAGNOSTICS_INTERVAL
 from robustloc.service.daemon import Service
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
@@ -314,6 +315,58 @@ def test_a_burst_of_bearings_does_not_lose_the_vehicles_heartbeat(tmp_path):
             pub.undeclare()
             sensor.close()
     finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_flood_of_refused_bearings_is_cheap_counted_exactly_and_each_reason_shown(tmp_path):
+    """3 000 bearings the service must refuse (three kinds), as fast as a BLOCK publisher
+    on a peer of its own puts them, one good one in the middle: every refusal counted in
+    service/state, few diagnostics messages, each kind's reason on one of them, their
+    ``suppressed`` counts adding up, and the good bearing used."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1, 2), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0)
+    diags: list[Diagnostics] = []
+    sub = pair.b.declare_subscriber(keys.diagnostics("robustloc"),
+                                    lambda s: diags.append(Diagnostics.from_bytes(s.payload.to_bytes())))
+    n = 3000
+    try:
+        with Service(config, session=pair.a) as svc:
+            link = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
+            link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
+            link.send(link.mav.local_position_ned_encode(1000, 0.0, -0.5, 0, 0, 0, 0))
+            link.send(link.mav.local_position_ned_encode(2000, 0.0, -0.5, 0, 0, 0, 0))
+            assert wait_until(lambda: svc.core.vehicles[1].registered, 10)
+            sensor = zenoh.open(zenoh_config(connect=(pair.endpoint,)))
+            assert wait_until(lambda: list(sensor.info.peers_zid()), 10)
+            pub = sensor.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
+            bad = [b"{not json", Bearing(vehicle=77, time=1.5, azimuth=0.5, frame="world", sigma=0.1).to_bytes(),
+                   Bearing(vehicle=2, time=1.5, azimuth=0.5, frame="world", sigma=0.1).to_bytes()]
+            t0 = time.monotonic()
+            for i in range(n):
+                if i == n // 2:
+                    pub.put(Bearing(vehicle=1, time=1.5, azimuth=1.0, frame="world", sigma=0.1).to_bytes())
+                pub.put(bad[i % 3])
+            state_key = keys.service_queryable("robustloc", "state")
+            assert wait_until(lambda: query_json(pair.b, state_key)["counters"].get("rejected.bearing") == n, 60)
+            counters = query_json(pair.b, state_key)["counters"]
+            assert counters["bearing.accepted"] == 1 and counters["rejected.bearing"] == n
+            # the tail of the flood reaches diagnostics within an interval
+            assert wait_until(lambda: diags and diags[-1].counters.get("rejected.bearing") == n, 10)
+            elapsed = time.monotonic() - t0
+            assert len(diags) <= 3 + elapsed / DIAGNOSTICS_INTERVAL, (len(diags), elapsed)
+            assert diags[0].counters["rejected.bearing"] == 1 and diags[0].suppressed == {}   # the first at once
+            reasons = {r.reason for d in diags for r in d.last_rejections}
+            for shown in ("undecodable", "unknown vehicle 77", "vehicle 2 published on vehicle 1's key"):
+                assert any(r.startswith(shown) for r in reasons), (shown, reasons)
+            suppressed = sum(d.suppressed.get("bearing", 0) for d in diags)
+            assert n - len(diags) <= suppressed <= n - 1
+            assert svc.dropped == 0
+            pub.undeclare()
+            sensor.close()
+            link.close()
+    finally:
+        sub.undeclare()
         pair.b.close()
         pair.a.close()
 

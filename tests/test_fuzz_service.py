@@ -28,11 +28,11 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from conftest import open_zenoh_pair, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink, new_mavlink
-from robustloc.bridges.messages import Bearing
+from robustloc.bridges.messages import Bearing, Diagnostics
 from robustloc.errors import InputError
 from robustloc.graphs.criteria import parse_criterion
 from robustloc.service.config import MAX_CANDIDATES, MAX_SHOWN_CANDIDATES, RUNTIME_KEYS, ServiceConfig
-from robustloc.service.core import ServiceCore
+from robustloc.service.core import DIAGNOSTICS_INTERVAL, ServiceCore
 from robustloc.service.intake import FUTURE_TOLERANCE, MAX_PAYLOAD
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
@@ -57,12 +57,15 @@ def fuzz_settings(nightly: bool):
 class FakeOutputs:
     def __init__(self) -> None:
         self.published: Counter = Counter()
+        self.diagnostics: list[Diagnostics] = []   # as published, decoded
         self.sent: list = []
         self.order: list[str] = []   # calls in order: "send TYPE", "commands_sent", or the topic published
 
     def publish(self, topic: str, payload: bytes) -> None:
         self.published[topic] += 1
         self.order.append(topic)
+        if topic == "diagnostics":
+            self.diagnostics.append(Diagnostics.from_bytes(payload))
 
     def send(self, vehicle: int, msg) -> None:
         self.sent.append((vehicle, msg))
@@ -151,6 +154,55 @@ def check_bad(rig: Rig, key: str, apply, spec, exactly_one: bool = True) -> None
     assert (got == 1) if exactly_one else (got >= 1), (key, spec, got)
     TALLY[key] += 1
     return result
+
+
+def test_a_flood_of_refusals_is_coalesced_on_diagnostics_and_counted_exactly(rig):
+    """The first refusal of a burst is published at once; the rest of its key within
+    DIAGNOSTICS_INTERVAL s go out in one message carrying how many they were; another
+    key's first refusal is not held back; the counters are exact throughout."""
+    core, out = rig.core, rig.out
+    core.tick(rig.now)
+    assert not core._suppressed
+    sent, c0 = len(out.diagnostics), core.counters["rejected.bearing"]
+    for i in range(1000):
+        core.handle_bearing_payload(1, b"{not json %d" % i, rig.now)
+    assert len(out.diagnostics) == sent + 1   # the first, at once
+    first = out.diagnostics[-1]
+    assert first.counters["rejected.bearing"] == c0 + 1 and first.suppressed == {}
+    assert first.last_rejections[-1].reason.startswith("undecodable")
+    assert core.counters["rejected.bearing"] == c0 + 1000   # every one counted
+    rig.now += 0.5 * DIAGNOSTICS_INTERVAL
+    core.tick(rig.now)
+    assert len(out.diagnostics) == sent + 1   # within the interval: held
+    rig.now += 0.51 * DIAGNOSTICS_INTERVAL
+    core.tick(rig.now)
+    assert len(out.diagnostics) == sent + 2
+    tail = out.diagnostics[-1]
+    assert tail.suppressed == {"bearing": 999} and tail.counters["rejected.bearing"] == c0 + 1000
+    assert tail.last_rejections[-1].reason.startswith("undecodable")
+    # another kind right after: its own first refusal goes out at once, with its reason
+    rig.now += 0.1 * DIAGNOSTICS_INTERVAL
+    assert core.request("config", b'{"candidates": -1}')["ok"] is False
+    assert len(out.diagnostics) == sent + 3 and out.diagnostics[-1].suppressed == {}
+    assert out.diagnostics[-1].last_rejections[-1].key == "config"
+    core.handle_bearing_payload(1, Bearing(vehicle=77, time=1.0, azimuth=0.0, frame="world", sigma=0.1).to_bytes(),
+                                rig.now)
+    assert len(out.diagnostics) == sent + 3   # bearing's interval has not passed: held
+    rig.now += DIAGNOSTICS_INTERVAL
+    core.tick(rig.now)
+    assert len(out.diagnostics) == sent + 4 and out.diagnostics[-1].suppressed == {"bearing": 1}
+    assert out.diagnostics[-1].last_rejections[-1].reason == "unknown vehicle 77"
+    # each refusal is either a message's first or counted in one's suppressed: none lost
+    published = out.diagnostics[sent:]
+    assert 1 + sum(d.suppressed.get("bearing", 0) for d in published) == core.counters["rejected.bearing"] - c0
+    assert out.diagnostics[-1].counters["rejected.config"] == core.counters["rejected.config"] == 1
+    rig.now += DIAGNOSTICS_INTERVAL
+    core.tick(rig.now)
+    assert len(out.diagnostics) == sent + 4   # nothing held: nothing more
+    core.diagnostics_interval = 0.0   # 0: one message per refusal
+    for i in range(5):
+        core.handle_bearing_payload(1, b"[", rig.now)
+    assert len(out.diagnostics) == sent + 9
 
 
 # ------------------------------------------------------------------------------ strategies
