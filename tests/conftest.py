@@ -65,6 +65,17 @@ def journal_mission_state(journal) -> str | None:
     return json.loads(row[0])["state"] if row else None
 
 
+def journal_event_count(journal, kind: str) -> int:
+    """How many events of ``kind`` a journal file holds, read-only beside the service writing it."""
+    if not os.path.exists(journal):
+        return 0
+    try:
+        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
+            return db.execute("SELECT COUNT(*) FROM events WHERE kind=?", (kind,)).fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
 def zenoh_config(listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> zenoh.Config:
     """Peer-mode config, multicast scouting off, explicit endpoints only."""
     conf = zenoh.Config()

@@ -15,6 +15,7 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -22,7 +23,7 @@ import cv2
 import jsonschema
 import numpy as np
 import pytest
-from conftest import free_port, query_json, wait_until
+from conftest import free_port, journal_event_count, query_json, wait_until
 from mcap.reader import make_reader
 from test_service import PAPER, Mission
 from test_sim_mavproxy import Lines
@@ -49,12 +50,21 @@ SCHEMAS = Path(__file__).resolve().parents[1] / "docs" / "schemas"
 #: the SDK's name for the ws-protocol (identical to foxglove.websocket.v1, which older clients offer)
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 OP_MESSAGE_DATA = 1
+#: the SDK's status when a subscribe names a channel it has not put in the client's map yet
+UNKNOWN_CHANNEL = re.compile(r"Unknown channel ID: (\d+)$")
+MAX_RESUBSCRIBES = 20   # per channel
+RESUBSCRIBE_PAUSE = 0.005   # s, times the attempt: 1 s in all after 20
 CAMERA = Equirectangular360(360, 60)
 
 
 class WsClient:
     """A Foxglove WebSocket client: subscribes to every channel as it is advertised and
-    decodes each binary message-data frame against its channel's advertised schema."""
+    decodes each binary message-data frame against its channel's advertised schema.
+
+    A subscribe the server refuses as "Unknown channel ID" for a channel it advertised
+    (and has not unadvertised) is sent again: foxglove-sdk's server sends a new channel's
+    advertise before it enters the channel in the client's map, so a client that
+    subscribes at once can be refused under load (``refused`` lists those channel ids)."""
 
     def __init__(self, port: int) -> None:
         self.port = port
@@ -65,6 +75,8 @@ class WsClient:
         self.subs: dict[int, int] = {}         # subscription id -> channel id
         self.messages: dict[str, list] = defaultdict(list)   # topic -> [(log_time ns, decoded)]
         self.errors: list[str] = []
+        self.refused: list[int] = []           # channel ids whose subscribe the server refused (then sent again)
+        self._gone: set[int] = set()           # channel ids unadvertised
         self._decoders: dict[int, object] = {}
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -117,11 +129,28 @@ class WsClient:
                     with self._lock:
                         for ch in msg["channels"]:
                             self.channels[ch["id"]] = ch
-                            self._decoders[ch["id"]] = self._decoder(ch)
                             sid = len(self.subs) + 1
                             self.subs[sid] = ch["id"]
                             subs.append({"id": sid, "channelId": ch["id"]})
+                    # at once, as the Foxglove app does; the decoders are made before the next frame is read
                     ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    for ch in msg["channels"]:
+                        self._decoders[ch["id"]] = self._decoder(ch)
+                elif msg["op"] == "unadvertise":
+                    with self._lock:
+                        self._gone.update(msg["channelIds"])
+                elif msg["op"] == "status" and (m := UNKNOWN_CHANNEL.match(msg.get("message", ""))):
+                    cid = int(m[1])
+                    with self._lock:
+                        self.refused.append(cid)
+                        again = [{"id": sid, "channelId": c} for sid, c in self.subs.items()
+                                 if c == cid and cid in self.channels and cid not in self._gone
+                                 and self.refused.count(cid) <= MAX_RESUBSCRIBES]
+                    if again:   # after a pause: the server enters the channel once its thread runs again
+                        time.sleep(RESUBSCRIBE_PAUSE * self.refused.count(cid))
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": again}))
+                    else:
+                        self.errors.append(f"subscribe refused: {msg['message']}")
                 continue
             op, sid, log_time = struct.unpack_from("<BIQ", frame)
             if op != OP_MESSAGE_DATA:
@@ -335,6 +364,38 @@ def test_view_over_zenoh_forwards_camera_frames_and_health(tmp_path):
     assert any(line.startswith("service ok: mission completed") for line in logs), logs
 
 
+def test_a_client_connected_while_channels_appear_gets_every_one():
+    """300 channels made one after another on a foxglove-sdk server (as the view makes a
+    vehicle's channels at its first fix or frame) while a client is connected that
+    subscribes to each at its advertise, as the Foxglove app does: every channel streams to
+    it. The SDK sends a new channel's advertise before the channel is in the client's map,
+    so some of those subscribes are refused ("Unknown channel ID", a few percent beside
+    two busy cores); the client sends them again (``WsClient.refused``)."""
+    import foxglove
+
+    ctx = foxglove.Context()
+    server = foxglove.start_server(name="channels", host="127.0.0.1", port=0, context=ctx)
+    client = WsClient(server.port)
+    channels = []
+    try:
+        for i in range(300):
+            channels.append(foxglove.Channel(f"/made/{i}", message_encoding="json", context=ctx))
+            time.sleep(0.002)
+
+        def every_channel_streams():   # a message again on each channel not heard yet
+            missing = [ch for ch in channels if not client.messages[ch.topic()]]
+            for ch in missing:
+                ch.log({"n": 1})
+            return not missing
+        assert wait_until(every_channel_streams, 60, 0.05), (
+            [ch.topic() for ch in channels if not client.messages[ch.topic()]], client.refused, client.errors)
+    finally:
+        client.close()
+        server.stop()
+    assert not client.errors, client.errors
+    print(f"subscribes refused by the server and sent again: {len(client.refused)}")
+
+
 def test_camera_frames_never_crowd_out_the_estimates_and_keep_one_frame_a_vehicle(tmp_path):
     """Frames far beyond the view's queue, from three vehicles, with the view's thread not
     draining (a slow scene, no client): at most one frame a vehicle is held and one queue
@@ -493,16 +554,6 @@ def test_demo_feeds_the_view_the_truth_and_the_camera(tmp_path):
     assert counts[fx.vehicle_topic(1, "camera")] >= 4   # a frame at each look
 
 
-def _events(journal: Path, kind: str) -> int:
-    """How many events of ``kind`` a journal holds, read-only beside the service writing it."""
-    import sqlite3
-    try:
-        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
-            return db.execute("SELECT COUNT(*) FROM events WHERE kind=?", (kind,)).fetchone()[0]
-    except sqlite3.Error:
-        return 0
-
-
 @pytest.mark.parametrize("sig, when", [(signal.SIGTERM, "mission"), (signal.SIGINT, "mission"),
                                        (signal.SIGTERM, "view stays")])
 def test_demo_stopped_by_a_signal_leaves_a_complete_recording(tmp_path, sig, when):
@@ -517,7 +568,7 @@ def test_demo_stopped_by_a_signal_leaves_a_complete_recording(tmp_path, sig, whe
     try:
         lines = Lines(proc.stdout)
         if when == "mission":   # a few steps journaled: the mission is under way
-            assert wait_until(lambda: _events(out / "journal.db", "update") >= 3 or proc.poll() is not None, 120, 0.1)
+            assert wait_until(lambda: journal_event_count(out / "journal.db", "update") >= 3 or proc.poll() is not None, 120, 0.1)
         else:
             assert lines.wait_for("the live view stays on", 120), lines.lines
         assert proc.poll() is None, lines.lines
