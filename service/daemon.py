@@ -12,10 +12,10 @@ callback with a snapshot the worker refreshes (no GTSAM); ``config`` and ``missi
 with a payload are handed to the worker and answered by it; a payload under a wildcard
 key expression is refused by every queryable it reaches (a write needs the exact key).
 Every reply carries its queryable's own key, so ``get <prefix>/**`` returns each under
-its name. ``estimate``,
-``plan`` and ``diagnostics`` are advanced publishers with a cache (a late
-AdvancedSubscriber gets the latest at once) and queryables (a plain get returns the
-latest). A liveliness token ``<prefix>/liveliness/service`` announces the service.
+its name. ``estimate``, ``plan`` and ``diagnostics`` are advanced publishers with a
+cache (a late AdvancedSubscriber gets the latest at once) and queryables (a plain get
+returns the latest). A liveliness token ``<prefix>/liveliness/service`` announces the
+service.
 
 ``Service`` is a context manager; ``stop()`` (also on SIGTERM / Ctrl-C in ``serve``)
 finishes the current update, flushes the journal and closes the session.
