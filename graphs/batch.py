@@ -170,11 +170,11 @@ def solve_source(positions, azimuths, sigmas, loss: str = "none", k: float = 3.0
 
 
 def range_profile(positions, azimuths, sigmas, origin, source, factors, loss: str = "none",
-                  k: float = 3.0) -> np.ndarray:
+                  k: float = 3.0, directions: int = 241) -> np.ndarray:
     """Profile chi^2 of the range: for each ``f`` in ``factors``, the least chi^2 over
     sources at distance ``f x |source - origin|`` from ``origin`` (minimised over the
-    direction: a grid of 241 directions within +-60 deg of ``source``'s, then parabolic
-    refinement). Bearing-only information evaluated at a short estimate is overstated,
+    direction: a grid of ``directions`` directions within +-60 deg of ``source``'s, then
+    three finer grids of 21 around the best). Bearing-only information evaluated at a short estimate is overstated,
     so a covariance alone cannot say the range is bounded; the profile can."""
     u = np.asarray(positions, dtype=float).reshape(-1, 2)
     m = np.asarray(azimuths, dtype=float).reshape(-1)
@@ -184,7 +184,7 @@ def range_profile(positions, azimuths, sigmas, origin, source, factors, loss: st
     rho, phi0 = float(np.hypot(*d)), math.atan2(d[1], d[0])
     out = []
     for f in factors:
-        phis = phi0 + np.linspace(-math.pi / 3, math.pi / 3, 241)
+        phis = phi0 + np.linspace(-math.pi / 3, math.pi / 3, int(directions))
         step = phis[1] - phis[0]
         for _ in range(4):
             pts = o + f * rho * np.stack([np.cos(phis), np.sin(phis)], axis=1)

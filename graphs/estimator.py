@@ -230,6 +230,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         self.resolves = 0
         self._entry_try: tuple | None = None      # (bearings, estimate, cov, reason, bounded) of the last entry test
         self._entry_mark = 0                      # bearings at the last entry test
+        self._range_floor: tuple | None = None    # the last entry test's range floor: its inputs, or (origin, rho_low)
         self._check_mark = 0                      # in-graph bearings at the last re-solve check
         self._gate_covs: dict[int, tuple[int, np.ndarray]] = {}   # vehicle -> (pose index, joint cov)
         self._last_vehicle: int | None = None     # the vehicle of the latest odometry step

@@ -33,6 +33,10 @@ ENTRY_CHI2 = 4.0
 #: before entry, the maximum likelihood is the estimate reported (and planned on) once the
 #: same profile rises by this much (1 sigma each side); below, the pseudo-linear estimate
 REPORT_CHI2 = 1.0
+#: bisection steps of the range floor's search (``GraphEstimatorRecovery._near_range``)
+RANGE_FLOOR_STEPS = 4
+#: directions of the range floor's first profile grid (within +-60 deg; the entry test's: 241)
+RANGE_FLOOR_DIRECTIONS = 61
 
 #: a re-solved source replaces the incremental one only this many sigmas away (and with
 #: a chi^2 lower by ``resolve_chi2``): nearer, the incremental solution is not stuck, and
@@ -134,6 +138,7 @@ class GraphEstimatorRecovery:
         x, cov, reason = self.observability()
         if reason and not (reason.startswith("range not yet resolved") or reason.startswith("estimate lies behind")):
             self._entry_try = None
+            self._range_floor = None
             return x, cov, reason, ()
         n = len(self.bearings)
         if self._entry_try is not None and n - self._entry_mark < max(1.0, self.config.resolve_growth * self._entry_mark):
@@ -151,6 +156,7 @@ class GraphEstimatorRecovery:
             sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=starts, refine=2)
         except ObservabilityError as exc:
             self._entry_try = (n, x, cov, str(exc), False)
+            self._range_floor = None
             return x, cov, str(exc), ()
         gated = np.abs(sol.z) > c.outlier_gate if c.outlier_gate > 0 else np.zeros(n, dtype=bool)
         keep = ~gated
@@ -181,7 +187,56 @@ class GraphEstimatorRecovery:
             why = "" if rise >= ENTRY_CHI2 else (f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} "
                                                  f"at x{f[0]:.2f} / x{f[1]:.2f} of the range")
         self._entry_try = (n, sol.source, cov_ml, why, bounded)
+        # the range floor's inputs, evaluated only when a rule asks for it (range_floor)
+        self._range_floor = None
+        if why.startswith("range not yet resolved") and x is not None:
+            self._range_floor = ("pending", u[keep], m[keep], sig[keep], u[-1].copy(), sol.source, x)
         return sol.source, cov_ml, why, tuple(int(i) for i in np.flatnonzero(gated))
+
+    def _near_range(self, u, m, sig, origin, ml, estimate) -> tuple[np.ndarray, float] | None:
+        """(origin, rho_low) when the range profile of the source-only maximum likelihood
+        ``ml`` from ``origin`` rises by REPORT_CHI2 at the range of ``estimate`` (the
+        pseudo-linear one, biased short at long range): rho_low is then a range from
+        ``origin`` inside which that profile is above REPORT_CHI2 (bisection in log range,
+        RANGE_FLOOR_STEPS profile evaluations; conservative: the near end of the 1-sigma
+        interval, to RANGE_FLOOR_STEPS halvings of the gap); else None."""
+        c = self.config
+        rho = float(np.hypot(*(np.asarray(ml, dtype=float) - origin)))
+        lo = float(np.hypot(*(np.asarray(estimate, dtype=float) - origin))) / max(rho, 1e-12)
+        if not (0.0 < lo < 1.0):
+            return None
+        base = float(source_chi2(np.asarray(ml, dtype=float), u, m, sig, c.robust_loss, c.robust_k))
+
+        def above(f: float) -> bool:
+            prof = range_profile(u, m, sig, origin, ml, (f,), c.robust_loss, c.robust_k, RANGE_FLOOR_DIRECTIONS)
+            return float(prof[0]) - base >= REPORT_CHI2
+
+        if not above(lo):
+            return None
+        hi = 1.0
+        for _ in range(RANGE_FLOOR_STEPS):
+            mid = math.sqrt(lo * hi)
+            if above(mid):
+                lo = mid
+            else:
+                hi = mid
+        return np.asarray(origin, dtype=float).copy(), lo * rho
+
+    def range_floor(self, position) -> float | None:
+        """Before the source enters: a distance from ``position`` the source is at least
+        at (1 sigma of the last entry test's range profile), when that profile says the
+        pseudo-linear estimate is too near; None otherwise (entered, no profile, or the
+        pseudo-linear range is plausible). From the profile's origin ``o``:
+        ``rho_low - |position - o|`` (the triangle inequality)."""
+        f = self._range_floor
+        if self._entered or f is None:
+            return None
+        if f[0] == "pending":
+            f = self._range_floor = ("done", self._near_range(*f[1:]))
+        if f[1] is None:
+            return None
+        o, rho_low = f[1]
+        return max(0.0, rho_low - float(np.hypot(*(np.asarray(position, dtype=float)[:2] - o))))
 
     def _check_stuck(self) -> None:
         """Re-solve the source from range hypotheses (poses held at their estimates) each
@@ -336,6 +391,7 @@ class GraphEstimatorRecovery:
         self._outlier_set, self.outlier_indices, self.outliers = set(), [], 0
         self._gate_recent.clear()
         self._entry_try, self._entry_mark, self._check_mark = None, 0, 0
+        self._range_floor = None
         self._source_prior = None
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()

@@ -211,7 +211,7 @@ class Knowledge:
     measured; step, motion, bearing_std (rad), model_sigma (m): the mission model;
     reference_range: the circle baseline's radius, m (None: the range to the estimate);
     steps_left: the steps this vehicle has left in its mission, this one included (None: no
-    known end; the adaptive family's longest leg, planner.adaptive_leg).
+    known end; the adaptive family's longest leg, planner.adaptive_leg); range_floor: below.
     """
 
     positions: np.ndarray
@@ -231,6 +231,9 @@ class Knowledge:
     pending: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     reference_range: float | None = None
     steps_left: int | None = None
+    #: before the source is estimated, a distance (m) it is at least at from ``current``
+    #: (the estimator's range profile, ``range_floor``), or None
+    range_floor: float | None = None
     #: the arrays are the estimator's (finite float64, the shapes above; set by
     #: knowledge_from_estimator): the planner's state skips its O(K) checks
     from_estimator: bool = field(default=False, repr=False, compare=False)
@@ -322,10 +325,18 @@ def approach_angle(know: Knowledge) -> float:
     against the range ``rho`` to a usable estimate: ``asin(L / rho)``, the straight leg of length
     L whose bearing sweep is the largest (it ends where the line of sight is perpendicular to
     it; for L << rho, perpendicular). Approaching a source the mission cannot reach only
-    shortens the baseline."""
-    if know.steps_left is None or not usable_estimate(know):
+    shortens the baseline. ``rho`` is at least ``know.range_floor``: the pre-entry estimate
+    (pseudo-linear) is biased short at long range, or behind the bearings, the range profile
+    is neither."""
+    if know.steps_left is None:
         return APPROACH_ANGLE
-    rho = math.hypot(float(know.source[0]) - float(know.current[0]), float(know.source[1]) - float(know.current[1]))
+    rho = 0.0
+    if usable_estimate(know):
+        rho = math.hypot(float(know.source[0]) - float(know.current[0]), float(know.source[1]) - float(know.current[1]))
+    if know.range_floor is not None and know.range_floor > rho:
+        rho = float(know.range_floor)       # the pre-entry estimate is nearer than the data allow, or unusable
+    if not rho > 0.0:
+        return APPROACH_ANGLE
     reach = know.steps_left * know.step / rho
     return APPROACH_ANGLE if reach >= math.sin(APPROACH_ANGLE) else math.asin(reach)
 
@@ -413,6 +424,7 @@ def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, s
         first_az = float(azimuths[first])
     source = None if snapshot is None or snapshot.source is None else np.array(snapshot.source, dtype=float)
     joint = est.joint_covariance(vehicle) if rule.needs_joint and source is not None else None
+    floor = est.range_floor(pose) if rule.family == "adaptive" and not (snapshot is not None and snapshot.observable) else None
     pending = np.array(pending, dtype=float).reshape(-1, 2)
     if not np.isfinite(pending).all():
         raise InputError("pending targets must be finite")
@@ -422,4 +434,5 @@ def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, s
                      joint_cov=joint, own_position=own_pos, own_azimuth=own_az, first_azimuth=first_az,
                      step_index=len(est.tracks[vehicle].steps), step=float(step), motion=motion,
                      bearing_std=float(bearing_std), model_sigma=float(model_sigma), pending=pending,
-                     reference_range=reference_range, steps_left=steps_left, from_estimator=True)
+                     reference_range=reference_range, steps_left=steps_left, range_floor=floor,
+                     from_estimator=True)

@@ -371,6 +371,11 @@ class EstimatorBase:
         """Latest pose estimate (x, y, theta) of ``vehicle``."""
         return self._track(vehicle).poses[-1].copy()
 
+    def range_floor(self, position) -> float | None:
+        """A distance (m) from ``position`` the source is known to be at least at, before it
+        is estimated, or None (this estimator has no range profile)."""
+        return None
+
     def observability(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:
         """Pseudo-linear estimate, its first-order covariance, and "" or why it is not usable.
 

@@ -360,3 +360,35 @@ def test_archive_relinearises_when_the_robot_closes_in_on_the_source(monkeypatch
         closest.append(min(row[13] for row in res.rows))
     assert sorted(closest)[2] < 0.01                  # three of the four closed in to within 1 cm
     assert max(gaps) < 0.25, gaps                     # within 0.5 batch sigma
+
+
+def test_before_entry_the_range_floor_is_beyond_the_short_pseudo_linear_range_and_below_the_truth():
+    """Before a far source enters (5 m, step 60 of the users' case), the pseudo-linear
+    estimate is biased short; the estimator's ``range_floor`` (the near end of the entry
+    test's 1-sigma range-profile interval) is what the adaptive approach plans on. It must
+    lie beyond the pseudo-linear range (else it is not reported) and below the true range
+    in about 84 % of runs (one-sided 1 sigma): over 40 seeded runs at least 65 % of the
+    floors are below the truth (measured 80 %; at 84 % nominal, 65 % of 35 is 3.4 std
+    below), and the median floor / truth is below 1."""
+    case = replace(grid.CASES["far-5x-paper"], steps=60)
+    src = np.array([0.0, 5.0])
+    below, ratio = [], []
+    for seed in range(40):
+        est = _estimator_after(case, seed)
+        if est.update().observable:
+            continue
+        pos = est.pose(1)[:2]
+        floor = est.range_floor(pos)
+        x_pl, _cov, _why = est.observability()
+        if floor is None:
+            continue
+        assert floor > np.linalg.norm(x_pl - pos)
+        true = float(np.linalg.norm(src - pos))
+        below.append(floor <= true)
+        ratio.append(floor / true)
+    assert len(below) >= 20, len(below)
+    assert np.mean(below) >= 0.65, np.mean(below)
+    assert np.median(ratio) < 1.0
+    # once entered there is no floor
+    entered = _estimator_after(grid.CASES["paper"], 0)
+    assert entered.update().observable and entered.range_floor(entered.pose(1)[:2]) is None

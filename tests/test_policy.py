@@ -113,6 +113,41 @@ def test_the_adaptive_approach_turns_less_when_the_mission_cannot_reach_the_sour
         assert t[np.argmax(sweep)] == pytest.approx(math.asin(reach), abs=2e-4)
 
 
+def test_the_adaptive_approach_plans_on_the_range_floor_when_the_estimate_is_nearer_or_unusable():
+    """A pseudo-linear estimate 0.3 m away (biased short) with a range floor of 10 m: the
+    approach turns asin(L / 10 m), not 45 degrees; so does an estimate behind the bearing
+    (unusable) with the same floor. A floor nearer than the estimate changes nothing."""
+    from robustloc.graphs.policy import APPROACH_ANGLE, approach_angle
+
+    near = np.array([0.01, 0.3])
+    assert approach_angle(_know(source=near, steps_left=120)) == APPROACH_ANGLE
+    k = _know(source=near, steps_left=120, range_floor=10.0)
+    assert approach_angle(k) == pytest.approx(math.asin(1.2 / 10.0), rel=1e-12)
+    d = next_heading(k, "adaptive-d")
+    assert d.mode == "fallback-approach" and d.heading == pytest.approx(1.52 - math.pi / 2 + math.asin(0.12))
+    behind = _know(source=np.array([0.0, -10.0]), steps_left=12, range_floor=10.0)
+    assert approach_angle(behind) == pytest.approx(math.asin(0.12 / 10.0), rel=1e-12)
+    far = np.array([0.01, 10.0])
+    rho = float(np.hypot(*(far - np.array([0.01, 0.0]))))
+    assert approach_angle(_know(source=far, steps_left=120, range_floor=2.0)) == pytest.approx(math.asin(1.2 / rho))
+    # the service's and the comparison's knowledge carry the estimator's floor for the adaptive family only
+    from robustloc.graphs.estimator import GraphEstimator
+    from robustloc.graphs.policy import knowledge_from_estimator
+
+    class Floored(GraphEstimator):
+        def range_floor(self, position):
+            return 7.0
+
+    est = Floored()
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    est.add_bearing(1, 1.5)
+    snap = est.update()
+    for rule, expected in (("adaptive-d", 7.0), ("identification-d", None), ("straight", None)):
+        know = knowledge_from_estimator(est, snap, 1, rule, step=0.01, motion=MotionNoise(),
+                                        bearing_std=PAPER.bearing_std, steps_left=10)
+        assert know.range_floor == expected
+
+
 def test_a_planned_decision_carries_the_planners_scored_grid():
     """The decision exposes the grid and the scores the planner computed (no other work):
     the chosen heading is the grid's best where nothing else decides (unguarded, no
