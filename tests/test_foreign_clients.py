@@ -139,7 +139,7 @@ def test_a_vehicle_that_keeps_refusing_to_arm_makes_health_degraded_and_says_why
                            journal=str(tmp_path / "j.db"))
     health_key = keys.service_queryable("robustloc", "health")
     try:
-        with Service(config, session=pair.a) as svc:
+        with Service(config, session=pair.a):
             rover = PrearmFailingRover(pair.b)
             try:
                 assert wait_until(lambda: rover.mode == GUIDED, 10), rover.commands

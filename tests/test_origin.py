@@ -85,7 +85,7 @@ def test_service_started_after_the_announcement_requests_the_origin_through_the_
             # the vehicle is up and its boot announcement has gone by before the service listens
             assert wait_until(lambda: len(heartbeats) > 10, 20), "no MAVLink through the bridge"
             config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
-            with Service(config, session=pair.a) as svc:
+            with Service(config, session=pair.a):
                 state_key = keys.service_queryable("robustloc", "state")
 
                 def origin():
