@@ -15,7 +15,7 @@ from robustloc.errors import ConfigError
 from robustloc.graphs.mission import MISSIONS, MissionModel
 
 #: a scenario file's keys that describe the truth (and the run length): never the service's
-TRUTH_KEYS = ("source", "start", "start_heading_deg", "steps")
+TRUTH_KEYS = ("source", "start", "start_heading_deg", "steps", "vehicles")
 
 
 def read_scenario_file(path: str | Path) -> dict:

@@ -42,6 +42,10 @@ from robustloc.sim.sensors import Goniometer, noise_streams
 COLUMNS = ("strategy", "estimator", "run", "seed", "step", "true_x", "true_y", "est_x", "est_y", "error",
            "observable", "robot_x", "robot_y", "distance", "heading", "criterion", "criterion_value",
            "mode", "crlb", "nees", "info_bound")
+#: paths.csv columns (a fleet's comparison, sim.compare): every vehicle's robot_x ... mode of
+#: runs.csv, one row per (strategy, run, step, vehicle)
+VEHICLE_COLUMNS = ("robot_x", "robot_y", "distance", "heading", "criterion", "criterion_value", "mode")
+PATH_COLUMNS = ("strategy", "run", "step", "vehicle") + VEHICLE_COLUMNS
 
 
 @dataclass(frozen=True)
@@ -71,11 +75,19 @@ class RunResult:
     crash: str = ""            # "step k: Type: message" when the estimator raised; the run then
                                # drives on blind (no estimate) so every run has ``steps`` rows
     planner_errors: int = 0    # plans that raised; the fallback heading was used instead
+    paths: tuple = ()          # one row per (step, vehicle), in PATH_COLUMNS order
 
 
 def run_seed(seed: int, run: int) -> np.random.SeedSequence:
     """The run's seed sequence: ``SeedSequence([seed, run])`` (same for every strategy)."""
     return np.random.SeedSequence([int(seed), int(run)])
+
+
+def vehicle_seed(seed: int, run: int, vehicle: int) -> np.random.SeedSequence:
+    """Vehicle ``vehicle``'s seed sequence in run ``run``: the run's (:func:`run_seed`) for
+    vehicle 1, ``SeedSequence([seed, run, vehicle])`` for the others (a SITL rover seeded so
+    meets the same noise)."""
+    return run_seed(seed, run) if vehicle == 1 else np.random.SeedSequence([int(seed), int(run), int(vehicle)])
 
 
 class CrlbAccumulator:
@@ -90,12 +102,23 @@ class CrlbAccumulator:
         self.inv_var = 1.0 / float(bearing_std) ** 2
         self.info = np.zeros((2, 2))
 
-    def add(self, position) -> None:
+    def bearing_info(self, position) -> np.ndarray:
+        """g g^T / sigma_m^2 of one bearing from ``position`` (m) at the true source."""
         g = azimuth_gradient(self.source, np.asarray(position, dtype=float))
-        self.info += np.outer(g, g) * self.inv_var
+        return np.outer(g, g) * self.inv_var
+
+    def add(self, position) -> None:
+        self.info += self.bearing_info(position)
 
     def sqrt_trace(self) -> float:
         return crlb_sqrt_trace(self.info)
+
+    def with_bearings(self, positions) -> np.ndarray:
+        """J plus the information of bearings from ``positions`` (P, 2) (a copy; J unchanged)."""
+        info = self.info.copy()
+        for p in positions:
+            info += self.bearing_info(p)
+        return info
 
 
 def crlb_sqrt_trace(info) -> float:
@@ -129,62 +152,87 @@ def _nees(err: np.ndarray, cov) -> float:
     return float((c[1, 1] * x * x - 2.0 * c[0, 1] * x * y + c[0, 0] * y * y) / det)
 
 
+def _decide(est, snap, vehicle: int, rule, spec: RunSpec, k: int, pending, rng, reference_range: float) -> tuple[Decision, int]:
+    """The service's decision for ``vehicle`` at round ``k`` (graphs.policy), and 1 when the
+    planner raised (the fallback heading, perpendicular to its latest bearing, is used)."""
+    scn = spec.scenario
+    know = knowledge_from_estimator(est, snap, vehicle, rule, step=scn.step, motion=scn.motion_noise,
+                                    bearing_std=scn.bearing_std, model_sigma=scn.model_sigma, pending=pending,
+                                    reference_range=reference_range, steps_left=spec.steps - k + 1)
+    try:
+        return next_heading(know, rule, rng), 0
+    except RobustlocError:
+        return Decision(float(wrap_angle(know.own_azimuth - math.pi / 2)), math.nan, "", "planner-error"), 1
+
+
 def simulate_run(spec: RunSpec) -> RunResult:
-    """Drive one run of ``spec.steps`` steps and return one row per step (1..steps)."""
+    """Drive one run of ``spec.steps`` rounds and return one row per round (1..steps) and one
+    path row per (round, vehicle) (module docstring: the fleet's lockstep rounds)."""
     t0, c0 = time.perf_counter(), time.process_time()
     scn = spec.scenario
-    ss = run_seed(spec.seed, spec.run)
-    seed_word = int(ss.generate_state(1)[0])
-    rng_motion, rng_bearing, rng_strategy = noise_streams(ss)
+    n = scn.n_vehicles
+    ids = range(1, n + 1)
+    streams = [noise_streams(vehicle_seed(spec.seed, spec.run, v)) for v in ids]   # (motion, bearing, strategy)
+    seed_word = int(run_seed(spec.seed, spec.run).generate_state(1)[0])
     src = scn.source_array
-    u_true = scn.start_array.copy()
-    th_true = scn.start_heading
+    u_true = [p.copy() for p in scn.starts]
+    believed = [p.copy() for p in scn.starts]      # what each rover's odometry says (its telemetry)
+    th_true = list(scn.start_headings)
     motion, step, noise = scn.motion_noise, scn.step, scn.bearing_noise_model
     frame = scn.sensor_frame
-    gonio = Goniometer(src, frame, rng_bearing)
+    gonio = [Goniometer(src, frame, st[1]) for st in streams]
     oracle = is_oracle(spec.strategy)
     rule = None if oracle else parse_rule(spec.strategy, guard=spec.guard, candidates=spec.candidates)
-    initial_range = float(np.hypot(*(src - u_true)))
+    initial_range = [float(np.hypot(*(src - u))) for u in u_true]
     est = make_estimator(spec.estimator, EstimatorConfig(bearing_std=scn.bearing_std, motion=motion))
-    est.add_vehicle(1, (u_true[0], u_true[1], th_true))
+    for v in ids:
+        est.add_vehicle(v, (u_true[v - 1][0], u_true[v - 1][1], th_true[v - 1]))
     crlb = CrlbAccumulator(src, scn.bearing_std)
 
-    def bearing() -> float:
-        return gonio.measure(1, 0.0, u_true, th_true, noise).azimuth
+    def bearing(i: int) -> float:
+        return gonio[i].measure(i + 1, 0.0, u_true[i], th_true[i], noise).azimuth
 
-    est.add_bearing(1, bearing(), frame=frame)
-    crlb.add(u_true)
+    for i in range(n):
+        est.add_bearing(i + 1, bearing(i), frame=frame)
+        crlb.add(u_true[i])
     snap = est.update()
-    rows = []
+    rows, paths = [], []
     failures = planner_errors = 0
     crash = ""
-    alpha = float(est.pose(1)[2])
+    alpha = [float(est.pose(v)[2]) for v in ids]
     for k in range(1, spec.steps + 1):
-        if oracle:
-            dec = oracle_heading(crlb.info, src, u_true, step=step, bearing_std=scn.bearing_std,
-                                 initial_range=initial_range, horizon=oracle_horizon(spec.strategy, spec.steps - k + 1), candidates=spec.candidates)
-        elif not crash:
-            know = knowledge_from_estimator(est, snap, 1, rule, step=step, motion=motion, bearing_std=scn.bearing_std,
-                                            model_sigma=scn.model_sigma, reference_range=initial_range,
-                                            steps_left=spec.steps - k + 1)
-            try:
-                dec = next_heading(know, rule, rng_strategy)
-            except RobustlocError:
-                planner_errors += 1
-                dec = Decision(float(wrap_angle(know.own_azimuth - math.pi / 2)), math.nan, "", "planner-error")
-        else:
-            dec = Decision(alpha, math.nan, "", "estimator-crash")
-        alpha = dec.heading
-        r_true, a_true = motion.sample(rng_motion, alpha, step)
-        u_true = u_true + r_true * np.array([math.cos(a_true), math.sin(a_true)])
-        th_true = a_true
-        m_meas = bearing()
-        crlb.add(u_true)
+        decisions, pending = [], []
+        for i in range(n):        # each vehicle in turn, seeing the targets decided before it this round
+            if oracle:
+                info = crlb.with_bearings([u_true[j] + step * np.array([math.cos(alpha[j]), math.sin(alpha[j])])
+                                           for j in range(i)])
+                dec = oracle_heading(info, src, u_true[i], step=step, bearing_std=scn.bearing_std,
+                                     initial_range=initial_range[i],
+                                     horizon=oracle_horizon(spec.strategy, spec.steps - k + 1),
+                                     candidates=spec.candidates)
+            elif not crash:
+                dec, failed = _decide(est, snap, i + 1, rule, spec, k, pending, streams[i][2], initial_range[i])
+                planner_errors += failed
+            else:
+                dec = Decision(alpha[i], math.nan, "", "estimator-crash")
+            alpha[i] = dec.heading
+            decisions.append(dec)
+            # its target, as the service takes it: the believed (dead-reckoned) position plus a step
+            pending.append(believed[i] + step * np.array([math.cos(alpha[i]), math.sin(alpha[i])]))
+        measured = []
+        for i in range(n):        # every vehicle moves (its own motion draw), then takes its bearing
+            r_true, a_true = motion.sample(streams[i][0], alpha[i], step)
+            u_true[i] = u_true[i] + r_true * np.array([math.cos(a_true), math.sin(a_true)])
+            th_true[i] = a_true
+            measured.append(bearing(i))
+            believed[i] = pending[i]
+            crlb.add(u_true[i])
         if not crash:
             try:
-                est.add_odometry(1, step * np.array([math.cos(alpha), math.sin(alpha)]), alpha)
-                est.add_bearing(1, m_meas, frame=frame)
-                snap = est.update()
+                for i in range(n):
+                    est.add_odometry(i + 1, step * np.array([math.cos(alpha[i]), math.sin(alpha[i])]), alpha[i])
+                    est.add_bearing(i + 1, measured[i], frame=frame)
+                snap = est.update()       # one update per round, as the service's flush
             except (RobustlocError, RuntimeError, IndexError, ValueError) as exc:
                 # an estimator bug must not kill a whole comparison: record it, count the run
                 first = (str(exc).strip().splitlines() or [""])[0]
@@ -198,9 +246,11 @@ def simulate_run(spec: RunSpec) -> RunResult:
             nees = _nees(e, snap.source_cov) if snap.observable else math.nan
         else:
             ex = ey = err = nees = math.nan
+        vehicle_cols = [(float(u_true[i][0]), float(u_true[i][1]), float(np.hypot(*(src - u_true[i]))), alpha[i],
+                         decisions[i].used, decisions[i].score, decisions[i].mode) for i in range(n)]
         rows.append((spec.strategy, spec.estimator, spec.run, seed_word, k, float(src[0]), float(src[1]),
-                     ex, ey, err, int(bool(snap is not None and snap.observable)), float(u_true[0]),
-                     float(u_true[1]), float(np.hypot(*(src - u_true))), alpha, dec.used, dec.score, dec.mode,
+                     ex, ey, err, int(bool(snap is not None and snap.observable)), *vehicle_cols[0],
                      crlb.sqrt_trace(), nees, info_bound(crlb.info)))
+        paths.extend((spec.strategy, spec.run, k, i + 1, *vehicle_cols[i]) for i in range(n))
     return RunResult(spec, tuple(rows), time.perf_counter() - t0, failures, time.process_time() - c0, crash,
-                     planner_errors)
+                     planner_errors, tuple(paths))

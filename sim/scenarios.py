@@ -22,6 +22,15 @@ TOML keys (all optional, defaults = paper-2016)::
     outlier_rate = 0.0           # fraction of bearings uniformly wrong on the circle
     model_sigma = 0.0            # sigma_f, model discrepancy of the implicit residual, m
     sensor_frame = "world"       # "world" (goniometer azimuth) or "body" (bearing in robot frame)
+    vehicles = [                 # vehicles 2..N of a fleet (at most MAX_VEHICLES in all)  -- truth
+      {start = [1.0, 1.0], start_heading_deg = 180.0},   # start_heading_deg optional, 0
+    ]
+
+Vehicle 1 starts at ``start`` / ``start_heading_deg``; each entry of ``vehicles`` adds the
+next vehicle (2, 3, ...) with its own start (m, finite, off the source) and heading, so a
+file without ``vehicles`` is the one-robot scenario it always was. ``robustloc sim
+--vehicle N`` starts at the N-th start (:meth:`Scenario.for_vehicle`); the comparison drives
+the fleet in lockstep rounds (``sim.compare_run``).
 
 :data:`CASES` are the estimator grid's geometries and noise kinds (paper-2016 with the source
 farther or nearer, other bearing-noise kinds and scales, outliers, worse odometry), as
@@ -32,7 +41,7 @@ and ``robustloc compare --grid`` run the same scenarios.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -42,30 +51,109 @@ from robustloc.errors import ConfigError
 from robustloc.graphs.mission import MISSIONS, MissionModel
 from robustloc.scenario_files import TRUTH_KEYS, read_scenario_file, scenario_path
 
+#: most vehicles a scenario may have (vehicle 1 and MAX_VEHICLES - 1 entries of ``vehicles``)
+MAX_VEHICLES = 16
+
+
+def _finite_pair(v) -> bool:
+    return (isinstance(v, (tuple, list)) and len(v) == 2
+            and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v))
+
+
+def _finite_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass(frozen=True)
+class VehicleStart:
+    """Where one more vehicle of a fleet starts: ``start`` (m, world), ``start_heading_deg``."""
+
+    start: tuple[float, float]
+    start_heading_deg: float = 0.0
+
 
 @dataclass(frozen=True)
 class Scenario(MissionModel):
     """A mission model plus the truth: ``source``, ``start`` (m, world), ``start_heading_deg``
+    of vehicle 1, ``vehicles`` (:class:`VehicleStart` of vehicles 2..N; empty: one robot)
     and the run length ``steps``."""
 
     source: tuple[float, float] = (0.0, 1.0)
     start: tuple[float, float] = (0.0, 0.0)
     start_heading_deg: float = 0.0
     steps: int = 120
+    vehicles: tuple[VehicleStart, ...] = ()
 
     def __post_init__(self) -> None:
         super().__post_init__()
         for name in ("source", "start"):
             v = getattr(self, name)
-            if len(v) != 2 or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v):
+            if not _finite_pair(v):
                 raise ConfigError(f"scenario {self.name!r}: {name} must be two finite numbers, got {v!r}")
             object.__setattr__(self, name, (float(v[0]), float(v[1])))
-        if not isinstance(self.start_heading_deg, (int, float)) or not math.isfinite(self.start_heading_deg):
+        if not _finite_number(self.start_heading_deg):
             raise ConfigError(f"scenario {self.name!r}: start_heading_deg must be a finite number")
         if not isinstance(self.steps, int) or isinstance(self.steps, bool) or self.steps < 1:
             raise ConfigError(f"scenario {self.name!r}: steps must be a positive integer, got {self.steps!r}")
         if math.dist(self.source, self.start) == 0.0:
             raise ConfigError(f"scenario {self.name!r}: start must differ from source")
+        object.__setattr__(self, "vehicles", self._checked_vehicles())
+
+    def _checked_vehicles(self) -> tuple[VehicleStart, ...]:
+        """``vehicles`` as VehicleStart s (TOML tables or VehicleStart s), ConfigError otherwise."""
+        where = f"scenario {self.name!r}: vehicles"
+        if not isinstance(self.vehicles, (tuple, list)):
+            raise ConfigError(f"{where} must be a list of tables {{start = [x, y], start_heading_deg = h}}")
+        if len(self.vehicles) > MAX_VEHICLES - 1:
+            raise ConfigError(f"{where}: at most {MAX_VEHICLES} vehicles in all, got {len(self.vehicles) + 1}")
+        out = []
+        for n, v in enumerate(self.vehicles, start=2):
+            if isinstance(v, dict):
+                unknown = sorted(set(v) - {"start", "start_heading_deg"})
+                if unknown:
+                    raise ConfigError(f"{where}: vehicle {n}: unknown keys {', '.join(map(str, unknown))}")
+                if "start" not in v:
+                    raise ConfigError(f"{where}: vehicle {n} needs a start = [x, y]")
+                v = VehicleStart(v["start"], v.get("start_heading_deg", 0.0))
+            if not isinstance(v, VehicleStart):
+                raise ConfigError(f"{where}: vehicle {n} must be a table {{start = [x, y], start_heading_deg = h}}, "
+                                  f"got {v!r}")
+            if not _finite_pair(v.start):
+                raise ConfigError(f"{where}: vehicle {n}: start must be two finite numbers, got {v.start!r}")
+            if not _finite_number(v.start_heading_deg):
+                raise ConfigError(f"{where}: vehicle {n}: start_heading_deg must be a finite number, "
+                                  f"got {v.start_heading_deg!r}")
+            start = (float(v.start[0]), float(v.start[1]))
+            if math.dist(self.source, start) == 0.0:
+                raise ConfigError(f"{where}: vehicle {n}: start must differ from source")
+            out.append(VehicleStart(start, float(v.start_heading_deg)))
+        return tuple(out)
+
+    @property
+    def n_vehicles(self) -> int:
+        """Vehicles of the scenario: 1 + len(vehicles)."""
+        return 1 + len(self.vehicles)
+
+    def for_vehicle(self, vehicle: int) -> "Scenario":
+        """The scenario as vehicle ``vehicle`` (1..n_vehicles) sees it: its start and heading
+        as ``start`` / ``start_heading_deg`` (the SITL rover's), no other vehicles."""
+        if isinstance(vehicle, bool) or not isinstance(vehicle, int) or not 1 <= vehicle <= self.n_vehicles:
+            raise ConfigError(f"scenario {self.name!r} has {self.n_vehicles} vehicle(s): no vehicle {vehicle!r} "
+                              "(add its start to the scenario's vehicles list)")
+        if vehicle == 1:
+            return replace(self, vehicles=())
+        v = self.vehicles[vehicle - 2]
+        return replace(self, start=v.start, start_heading_deg=v.start_heading_deg, vehicles=())
+
+    @property
+    def starts(self) -> np.ndarray:
+        """(n_vehicles, 2) start positions, m, vehicle 1 first."""
+        return np.array([self.start] + [v.start for v in self.vehicles], dtype=float)
+
+    @property
+    def start_headings(self) -> tuple[float, ...]:
+        """Start headings of vehicles 1..n_vehicles, rad."""
+        return (self.start_heading,) + tuple(math.radians(v.start_heading_deg) for v in self.vehicles)
 
     @property
     def start_heading(self) -> float:
