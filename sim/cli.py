@@ -36,7 +36,9 @@ def register(subparsers: Any) -> None:
                     "ground truth on <prefix>/sim/truth.")
     p.add_argument("--scenario", default="paper-2016",
                    help=f"preset ({', '.join(PRESETS)}) or a .toml file (default: paper-2016)")
-    p.add_argument("--vehicle", type=int, default=1, help="MAVLink system id (default 1)")
+    p.add_argument("--vehicle", type=int, default=1,
+                   help="MAVLink system id (default 1); with a fleet's scenario (its vehicles key) also which of "
+                        "its starts, the N-th")
     p.add_argument("--udp", action="append", default=[], metavar="DEVICE",
                    help="pymavlink device, e.g. udpout:127.0.0.1:14550, udpin:0.0.0.0:14551, tcpin:0.0.0.0:5760 "
                         "(repeatable)")
@@ -77,6 +79,8 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.vehicle <= 254:
         raise ConfigError(f"--vehicle must be a MAVLink system id in 1..254 (255 is a ground station's), "
                           f"got {args.vehicle}")
+    if scenario.n_vehicles > 1:   # a fleet's scenario: system id N starts at its N-th start
+        scenario = scenario.for_vehicle(args.vehicle)
     config = SitlConfig(vehicle=args.vehicle, seed=args.seed, lockstep=args.lockstep, tick_us=LOCKSTEP_TICK_US,
                         udp=tuple(args.udp), prefix=args.prefix, camera=args.camera, params=tuple(args.param),
                         bearing_key=args.bearing_key, goniometer=args.goniometer)
@@ -101,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
                 previous[sig] = signal.signal(sig, lambda *_: stop.set())
         try:
             with vehicle:
-                print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}) running, seed "
+                print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}, start {scenario.start[0]:g}, "
+                      f"{scenario.start[1]:g}) running, seed "
                       f"{vehicle.rover.seed_sequence.entropy} (--seed reruns it), prefix {args.prefix}; "
                       f"{where}; Ctrl-C to stop", flush=True)
                 stop.wait(args.duration)

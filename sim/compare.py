@@ -4,7 +4,9 @@ Runs every (strategy, run) of a scenario in-process on ``robustloc.graphs`` with
 simulated robot of :mod:`robustloc.sim.compare_run`, then writes to ``--out``:
 
 - ``runs.csv``: one row per (strategy, run, step) (columns: ``compare_run.COLUMNS``; m, rad);
-  the same arguments give byte-identical files (explicit seeds, fixed merge order);
+  the same arguments give byte-identical files (explicit seeds, fixed merge order); with a
+  fleet (a scenario with ``vehicles``) its robot columns are vehicle 1's, and ``paths.csv``
+  holds every vehicle's, one row per (strategy, run, step, vehicle) (``compare_run.PATH_COLUMNS``);
 - ``summary.json`` / ``summary.md``: statistics, each strategy paired run by run against a
   baseline (identification-d by default: every strategy gets the same noise in run i), and
   the paper's claims checked, from :mod:`robustloc.sim.report`;
@@ -38,7 +40,7 @@ from tqdm import tqdm
 
 from robustloc.errors import ConfigError
 from robustloc.graphs.planner import kernel_loaded
-from robustloc.sim.compare_run import COLUMNS, RunResult, RunSpec, simulate_run
+from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult, RunSpec, simulate_run
 from robustloc.sim.oracle import ORACLES
 from robustloc.sim.plots import write_figures
 from robustloc.sim.report import REFERENCE, arrays, markdown, seeds_markdown, summarise
@@ -147,13 +149,14 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def csv_text(results: list[RunResult]) -> str:
-    """runs.csv content: header + one row per (strategy, run, step); deterministic."""
+def csv_text(results: list[RunResult], table: str = "rows") -> str:
+    """runs.csv content: header + one row per (strategy, run, step); with ``table="paths"``
+    paths.csv's: one row per (strategy, run, step, vehicle). Deterministic."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(COLUMNS)
+    w.writerow(COLUMNS if table == "rows" else PATH_COLUMNS)
     for res in results:
-        for row in res.rows:
+        for row in getattr(res, table):
             w.writerow([_fmt(v) for v in row])
     return buf.getvalue()
 
@@ -188,6 +191,8 @@ def compare(scenario: str | Scenario = "paper-2016", *, runs: int = 200, steps: 
     wall = time.perf_counter() - t0
     csv_path = out / "runs.csv"
     csv_path.write_text(csv_text(results), encoding="utf-8")
+    if scn.n_vehicles > 1:
+        (out / "paths.csv").write_text(csv_text(results, "paths"), encoding="utf-8")
     summary = summarise(config, results, wall)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     cmd = command or (f"robustloc compare --scenario {scn.name} --runs {runs} --steps {config.steps} --jobs {jobs} "

@@ -108,7 +108,8 @@ def colours(strategies) -> dict[str, tuple]:
 
 
 def _title(config) -> str:
-    return (f"{config.scenario.name}, {config.estimator} estimator, {config.runs} runs x {config.steps} steps, "
+    fleet = f"{config.scenario.n_vehicles} vehicles, " if config.scenario.n_vehicles > 1 else ""
+    return (f"{config.scenario.name}, {fleet}{config.estimator} estimator, {config.runs} runs x {config.steps} steps, "
             f"seed {config.seed}{'' if config.guard else ', trap guard off'}")
 
 
@@ -121,11 +122,12 @@ def _finite_or_nan(a):
 # ----------------------------------------------------------------------------------------------
 
 def trajectories_figure(config, data, summary, command=None):
-    """Paper Fig. 1a: each strategy's paths in a map view; the source and start in every panel."""
+    """Paper Fig. 1a: each strategy's paths in a map view (every vehicle's, for a fleet); the
+    source and the starts in every panel."""
     plt = _pyplot()
     scn = config.scenario
     src_e, src_n = map_xy(scn.source_array)
-    st_e, st_n = map_xy(scn.start_array)
+    st_e, st_n = map_xy(scn.starts)            # (vehicles,) each
     strategies = config.strategies
     n = len(strategies)
     ncols = min(4, n)
@@ -134,21 +136,23 @@ def trajectories_figure(config, data, summary, command=None):
                              squeeze=False)
     east = np.concatenate([data[s]["robot_y"].ravel() for s in strategies])
     north = np.concatenate([data[s]["robot_x"].ravel() for s in strategies])
-    xlim, ylim = map_limits(east, north, [(src_e, src_n), (st_e, st_n)])
+    xlim, ylim = map_limits(east, north, [(src_e, src_n)] + list(zip(st_e, st_n)))
     col = colours(strategies)
     alpha = max(0.03, min(0.3, 6.0 / config.runs))
     for ax, s in zip(axes.flat, strategies):
         d = data[s]
-        pe = np.column_stack([np.full(config.runs, st_e), d["robot_y"]])
-        pn = np.column_stack([np.full(config.runs, st_n), d["robot_x"]])
         c, _ls = col[s]
-        for i in range(config.runs):
-            ax.plot(pe[i], pn[i], color=c, lw=0.6, alpha=alpha)
         final = np.where(np.isfinite(d["error"][:, -1]), d["error"][:, -1], np.inf)
         rep = int(np.argsort(final, kind="stable")[config.runs // 2])
-        ax.plot(pe[rep], pn[rep], color="black", lw=1.6, label="median-error run")
+        for v in range(scn.n_vehicles):
+            pe = np.column_stack([np.full(config.runs, st_e[v]), d["robot_y"][:, :, v]])
+            pn = np.column_stack([np.full(config.runs, st_n[v]), d["robot_x"][:, :, v]])
+            for i in range(config.runs):
+                ax.plot(pe[i], pn[i], color=c, lw=0.6, alpha=alpha)
+            ax.plot(pe[rep], pn[rep], color="black", lw=1.6, label="median-error run" if v == 0 else None)
         ax.plot(src_e, src_n, marker="*", ms=13, color="crimson", ls="none", label="source x*", zorder=5)
-        ax.plot(st_e, st_n, marker="o", ms=6, color="black", mfc="white", ls="none", label="start u₁", zorder=5)
+        ax.plot(st_e, st_n, marker="o", ms=6, color="black", mfc="white", ls="none",
+                label="start u₁" if scn.n_vehicles == 1 else "starts", zorder=5)
         e = summary["strategies"][s]
         ratio = e["final_distance_ratio"]
         ax.set_title(f"{s}\nfinal range / initial {'–' if ratio is None else f'{ratio:.2f}'}, "

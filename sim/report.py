@@ -30,7 +30,7 @@ import platform
 import numpy as np
 
 from robustloc.graphs.planner import kernel_loaded
-from robustloc.sim.compare_run import COLUMNS, RunResult
+from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
 from robustloc.sim.stats import bootstrap_ci, chi2_even_quantile, holm, nees_test, paired_comparison, steps_to_accuracy, verdict
 from robustloc.sim.strategies import family
 
@@ -65,17 +65,30 @@ def _num(v):
     return round(v, 8) if math.isfinite(v) else None
 
 
+#: arrays' per-vehicle columns, (runs, steps, vehicles) each (from RunResult.paths)
+PATH_ARRAYS = ("robot_x", "robot_y", "distance")
+
+
 def arrays(results: list[RunResult], strategies, runs: int, steps: int) -> dict[str, dict[str, np.ndarray]]:
-    """strategy -> column -> (runs, steps) array (error, distance, crlb, nees, robot_x, robot_y, info_bound)."""
-    cols = ("error", "distance", "crlb", "nees", "robot_x", "robot_y", "info_bound")
+    """strategy -> column -> array: (runs, steps) for the run's columns (error, crlb, nees,
+    info_bound: one value per round, whatever the fleet) and (runs, steps, vehicles) for
+    :data:`PATH_ARRAYS` (every vehicle's position and range to the source)."""
+    cols = ("error", "crlb", "nees", "info_bound")
     col = {name: COLUMNS.index(name) for name in cols + ("run", "step")}
-    out = {s: {c: np.full((runs, steps), np.nan) for c in cols} for s in strategies}
+    pcol = {name: PATH_COLUMNS.index(name) for name in PATH_ARRAYS + ("run", "step", "vehicle")}
+    n = max((res.spec.scenario.n_vehicles for res in results), default=1)
+    out = {s: {c: np.full((runs, steps), np.nan) for c in cols} | {c: np.full((runs, steps, n), np.nan)
+                                                                     for c in PATH_ARRAYS} for s in strategies}
     for res in results:
         a = out[res.spec.strategy]
         for row in res.rows:
             i, k = row[col["run"]], row[col["step"]] - 1
-            for c in a:
+            for c in cols:
                 a[c][i, k] = row[col[c]]
+        for row in res.paths:
+            i, k, v = row[pcol["run"]], row[pcol["step"]] - 1, row[pcol["vehicle"]] - 1
+            for c in PATH_ARRAYS:
+                a[c][i, k, v] = row[pcol[c]]
     return out
 
 
@@ -86,7 +99,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     strategies, runs, steps, estimator, seed, jobs, guard, candidates are read).
     """
     scn = config.scenario
-    initial_range = float(np.hypot(*(scn.source_array - scn.start_array)))
+    initial_range = float(np.mean(np.hypot(*(scn.source_array - scn.starts).T)))   # the vehicles' mean
     threshold = 0.5 * initial_range
     cps = checkpoints(config.steps)
     data = arrays(results, config.strategies, config.runs, config.steps)
@@ -125,7 +138,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         last = err[:, -1]
         fin = np.isfinite(last)
         entry["divergent_runs"] = int(np.sum(~fin | (np.where(fin, last, 0.0) > threshold)))
-        dist = d["distance"][:, -1]
+        dist = d["distance"][:, -1, :].mean(axis=1)     # per run, the fleet's mean range
         entry["final_distance"] = _num(np.mean(dist))
         entry["final_distance_ci"] = [_num(v) for v in bootstrap_ci(dist, np.mean, rng)]
         entry["final_distance_ratio"] = _num(np.mean(dist) / initial_range)
@@ -162,7 +175,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     for s, block in paired_block(data, config.strategies, baseline, cps, rng).items():
         per[s]["paired"] = block
     summary = {
-        "scenario": scn.name, "estimator": config.estimator, "runs": config.runs, "steps": config.steps,
+        "scenario": scn.name, "vehicles": scn.n_vehicles, "estimator": config.estimator, "runs": config.runs, "steps": config.steps,
         "seed": config.seed, "jobs": config.jobs, "guard": config.guard, "candidates": config.candidates,
         "checkpoints": [str(c) for c in cps], "initial_range": initial_range, "divergence_threshold": threshold,
         "baseline": baseline, "alpha": ALPHA, "accuracy_levels": list(ACCURACY_LEVELS),
@@ -308,6 +321,16 @@ def _steps(v, steps):
     return f"> {steps}" if v is None else f"{v:.0f}"
 
 
+def _fleet_text(vehicles: int) -> str:
+    """summary.md's opening words on the fleet."""
+    if vehicles == 1:
+        return "One vehicle. "
+    return (f"{vehicles} vehicles in lockstep rounds: in each step every vehicle plans in turn (vehicle 1 first), "
+            "seeing the targets of those before it, then all move and take a bearing, and the estimator makes one "
+            "update; the error is the fleet's source estimate, the distance the mean over the vehicles (each "
+            "vehicle's path in paths.csv; initial range: the vehicles' mean). ")
+
+
 def markdown(summary: dict, command: str) -> str:
     """summary.md text."""
     cps = summary["checkpoints"]
@@ -317,7 +340,8 @@ def markdown(summary: dict, command: str) -> str:
     baseline = summary.get("baseline", REFERENCE)
     lines = [f"# Criterion comparison — {summary['scenario']}, {summary['estimator']} estimator", "",
              f"Command: `{command}`", "",
-             (f"{summary['runs']} runs x {summary['steps']} steps per strategy, seed {summary['seed']}, "
+             (f"{_fleet_text(summary.get('vehicles', 1))}{summary['runs']} runs x {summary['steps']} steps per "
+              f"strategy, seed {summary['seed']}, "
               f"trap guard {'on' if summary['guard'] else 'off'} for the uncertainty/posterior/lookahead families "
               f"(identification-* and paper-uncertainty-d are never guarded), "
               f"{summary['candidates']} candidate headings (+ local refinement). Run i draws the same motion and "

@@ -1,9 +1,14 @@
-"""`robustloc sim`'s start line: the seed of a run, so that `--seed` reruns it."""
+"""`robustloc sim`'s start line (the seed of a run, so that `--seed` reruns it) and a fleet scenario's starts."""
 
 from __future__ import annotations
 
 import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
+import pytest
 from conftest import free_port
 
 from robustloc.cli import main
@@ -29,3 +34,40 @@ def test_the_start_line_names_the_seed_and_that_seed_reruns_it(capsys):
     again = RoverMotion(PRESETS["paper-2016"], seed=rover.seed_sequence.entropy)
     for a, b in zip(noise_streams(rover.seed_sequence), noise_streams(again.seed_sequence)):
         assert (a.random(8) == b.random(8)).all()
+
+
+FLEET = Path(__file__).resolve().parent.parent / "examples" / "scenarios" / "fleet-3.toml"
+
+
+def test_vehicle_2_of_a_fleet_scenario_starts_at_its_second_start():
+    """`robustloc sim --vehicle 2` on a fleet's scenario (a real process, stopped by SIGTERM):
+    its telemetry (pymavlink over a real UDP socket) comes from system id 2 at the scenario's
+    second start."""
+    from pymavlink import mavutil
+
+    from robustloc.sim.scenarios import load_scenario
+
+    port = free_port("udp")
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "sim", "--no-zenoh", "--udp",
+                             f"udpout:127.0.0.1:{port}", "--duration", "120", "--vehicle", "2",
+                             "--scenario", str(FLEET), "--seed", "3"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        msg = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=60)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+        gcs.close()
+    assert proc.returncode == 0, err
+    assert msg is not None and msg.get_srcSystem() == 2
+    second = load_scenario(FLEET).vehicles[0].start
+    assert (msg.x, msg.y) == pytest.approx(second, abs=1e-6)
+    assert "vehicle 2 (fleet-3, start 0.866025, 1.5) running" in out, out
+
+
+def test_a_vehicle_beyond_the_fleet_is_refused_in_one_line(capsys):
+    assert main(["sim", "--no-zenoh", "--udp", f"udpout:127.0.0.1:{free_port('udp')}", "--duration", "0.2",
+                 "--vehicle", "4", "--scenario", str(FLEET)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "has 3 vehicle(s): no vehicle 4" in err, err
