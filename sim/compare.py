@@ -111,18 +111,22 @@ def _worker_init() -> None:
 
 def run_all(config: CompareConfig, progress: bool = False) -> list[RunResult]:
     """Run every task of ``config`` (in ``config.jobs`` processes) and return results in merge order."""
-    specs = config.specs()
+    return run_specs(config.specs(), config.jobs, progress)
+
+
+def run_specs(specs: list[RunSpec], jobs: int = 1, progress: bool = False) -> list[RunResult]:
+    """Run ``specs`` (in ``jobs`` processes) and return their results in the order given."""
     bar = _progress(len(specs), progress)
     results: list[RunResult] = []
     try:
-        if config.jobs == 1:
+        if jobs == 1:
             for spec in specs:
                 results.append(simulate_run(spec))
                 bar.update(1)
         else:
             ctx = multiprocessing.get_context("spawn")
-            chunk = max(1, min(8, len(specs) // (8 * config.jobs)))
-            with ctx.Pool(config.jobs, initializer=_worker_init) as pool:
+            chunk = max(1, min(8, len(specs) // (8 * jobs)))
+            with ctx.Pool(jobs, initializer=_worker_init) as pool:
                 for res in pool.imap(simulate_run, specs, chunksize=chunk):
                     results.append(res)
                     bar.update(1)
@@ -302,4 +306,5 @@ def run(args) -> int:
     return 0
 
 
-__all__ = ["CompareConfig", "CompareResult", "compare", "compare_seeds", "csv_text", "register", "run", "run_all"]
+__all__ = ["CompareConfig", "CompareResult", "compare", "compare_seeds", "csv_text", "register", "run", "run_all",
+           "run_specs"]

@@ -60,6 +60,10 @@ class RunSpec:
     steps: int
     guard: bool = True
     candidates: int = 360
+    #: a fleet's vehicles see the targets decided before them in the round (the service's
+    #: rule); False ignores them, each vehicle planning as if alone: a measurement of what the
+    #: fleet rule is worth (benchmarks/fleet_rule.py), no rule the service runs
+    share_targets: bool = True
 
 
 @dataclass(frozen=True)
@@ -205,13 +209,14 @@ def simulate_run(spec: RunSpec) -> RunResult:
         for i in range(n):        # each vehicle in turn, seeing the targets decided before it this round
             if oracle:
                 info = crlb.with_bearings([u_true[j] + step * np.array([math.cos(alpha[j]), math.sin(alpha[j])])
-                                           for j in range(i)])
+                                           for j in range(i)] if spec.share_targets else ())
                 dec = oracle_heading(info, src, u_true[i], step=step, bearing_std=scn.bearing_std,
                                      initial_range=initial_range[i],
                                      horizon=oracle_horizon(spec.strategy, spec.steps - k + 1),
                                      candidates=spec.candidates)
             elif not crash:
-                dec, failed = _decide(est, snap, i + 1, rule, spec, k, pending, streams[i][2], initial_range[i])
+                dec, failed = _decide(est, snap, i + 1, rule, spec, k, pending if spec.share_targets else (),
+                                      streams[i][2], initial_range[i])
                 planner_errors += failed
             else:
                 dec = Decision(alpha[i], math.nan, "", "estimator-crash")
