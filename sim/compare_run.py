@@ -14,10 +14,23 @@ Simulated robot (paper §3.3, DESIGN §3):
   (:mod:`robustloc.sim.oracle`) plans on the truth instead (the true source, the true
   positions' Fisher information) and drives the same estimator.
 
+A fleet (a scenario with ``vehicles``, N > 1) runs in lockstep rounds, as the service's
+flush plans its idle vehicles: in round k every vehicle decides in turn, vehicle 1 first,
+with ``knowledge_from_estimator(..., pending=...)`` given the targets (believed position plus
+a step along the heading, as the service takes them) of the vehicles that decided before
+it this round; an oracle plans each vehicle in turn on the truth's information plus the
+bearings at the earlier vehicles' expected targets. Then every vehicle moves (its own
+motion draw) and takes its bearing, and the estimator gets every vehicle's odometry and
+bearing and makes **one** update. A row is a round: the fleet's source estimate, error,
+NEES and the bounds (CRLB and info bound over every vehicle's true positions); its robot
+columns are vehicle 1's; :attr:`RunResult.paths` has every vehicle's (:data:`PATH_COLUMNS`).
+With one vehicle the loop is the one-robot run it always was, row for row.
+
 Randomness: the run's :class:`numpy.random.SeedSequence` is ``SeedSequence([seed, run])``;
 ``sim.sensors.noise_streams`` spawns three independent streams from it (motion, bearing,
-strategy), as it does for a SITL rover seeded ``[seed, run]``. The stream of run i is the
-same for every strategy, so strategies see the same noise draws step by step.
+strategy), as it does for a SITL rover seeded ``[seed, run]``. Vehicle v > 1 of a fleet has
+its own, from ``SeedSequence([seed, run, v])`` (:func:`vehicle_seed`). The streams of run i
+are the same for every strategy, so strategies see the same noise draws step by step.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ headings in rad):
   95th-percentile error at three checkpoints (steps/3, 2 steps/3, steps: 40, 80, 120 by
   default) with bootstrap 95 % confidence intervals, ``divergent_runs`` (final error > 0.5 x
   the initial range, i.e. 0.5 m in paper-2016, or no estimate), mean final distance to the
-  source, ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step, NEES of the estimator
+  source (a fleet's: each run's mean over its vehicles; its initial range is their mean), ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step, NEES of the estimator
   against its own covariance and its chi-square test over runs (``nees_test``:
   :func:`robustloc.sim.stats.nees_test`), runtime per run, steps to reach 5 % and 2 % of the initial
   range; ``paired``: per checkpoint, the statistics of the per-run error against the
