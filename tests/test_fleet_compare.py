@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from compare_reference import one_robot_rows
 from pymavlink.dialects.v20 import ardupilotmega as M
+from test_policy import Outputs  # the service's outputs, keeping the targets it sends
 
 from robustloc.errors import ConfigError
 from robustloc.graphs.estimator import EstimatorConfig
@@ -183,21 +184,6 @@ def test_a_fleet_comparison_writes_every_vehicles_path(fleet, tmp_path):
 
 
 # --- the comparison's fleet decisions are the service's ------------------------------------------
-
-class Outputs:
-    def __init__(self) -> None:
-        self.targets: list = []
-
-    def publish(self, topic: str, payload: bytes) -> None:
-        pass
-
-    def send(self, vehicle: int, msg) -> None:
-        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-            self.targets.append((vehicle, float(msg.x), float(msg.y)))
-
-    def commands_sent(self) -> None:
-        pass
-
 
 @pytest.mark.parametrize("rule", ["posterior-d", "adaptive-d", "identification-d"])
 def test_the_service_drives_a_fleet_as_the_comparison_does(tmp_path, fleet, rule):
