@@ -79,8 +79,6 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.vehicle <= 254:
         raise ConfigError(f"--vehicle must be a MAVLink system id in 1..254 (255 is a ground station's), "
                           f"got {args.vehicle}")
-    if scenario.n_vehicles > 1:   # a fleet's scenario: system id N starts at its N-th start
-        scenario = scenario.for_vehicle(args.vehicle)
     config = SitlConfig(vehicle=args.vehicle, seed=args.seed, lockstep=args.lockstep, tick_us=LOCKSTEP_TICK_US,
                         udp=tuple(args.udp), prefix=args.prefix, camera=args.camera, params=tuple(args.param),
                         bearing_key=args.bearing_key, goniometer=args.goniometer)
@@ -105,8 +103,9 @@ def run(args: argparse.Namespace) -> int:
                 previous[sig] = signal.signal(sig, lambda *_: stop.set())
         try:
             with vehicle:
-                print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}, start {scenario.start[0]:g}, "
-                      f"{scenario.start[1]:g}) running, seed "
+                start = vehicle.rover.scenario.start   # a fleet's scenario: this vehicle's
+                print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}, start {start[0]:g}, "
+                      f"{start[1]:g}) running, seed "
                       f"{vehicle.rover.seed_sequence.entropy} (--seed reruns it), prefix {args.prefix}; "
                       f"{where}; Ctrl-C to stop", flush=True)
                 stop.wait(args.duration)

@@ -96,7 +96,7 @@ class Rover(RoverMotion):
         self.reboots = 0
         self.mode = self._initial_mode()
         self.armed = False
-        self.home = scenario.start_array.copy()
+        self.home = self.scenario.start_array.copy()
         self.speed_override: float | None = None  # MAV_CMD_DO_CHANGE_SPEED, m/s
         self.gcs_last_seen: float | None = None  # wall s
         self.failsafe_triggered = False

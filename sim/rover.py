@@ -85,6 +85,10 @@ class Leg:
 class RoverMotion:
     """The moving body: believed and true pose, the current leg, the sensors and the sinks.
 
+    With a fleet's scenario (``Scenario.vehicles``) vehicle N starts at the N-th start
+    (:attr:`scenario` is then ``scenario.for_vehicle(N)``); a one-robot scenario starts
+    every vehicle at its ``start``.
+
     ``seed`` seeds one :class:`numpy.random.SeedSequence` whose children feed the motion
     noise, the goniometer and the camera separately (:func:`noise_streams`), so
     stationary bearings never shift the motion noise. ``camera``: None, True (the default
@@ -95,6 +99,8 @@ class RoverMotion:
     def __init__(self, scenario: Scenario, *, vehicle: int = 1, seed: int | None = None, camera: Any = None) -> None:
         if isinstance(vehicle, bool) or not isinstance(vehicle, int) or not 1 <= vehicle <= 255:
             raise InputError(f"vehicle must be a MAVLink system id in 1..255, got {vehicle!r}")
+        if scenario.n_vehicles > 1:   # a fleet's scenario: this vehicle's start (ConfigError beyond the fleet)
+            scenario = scenario.for_vehicle(vehicle)
         self.scenario = scenario
         self.vehicle = vehicle
         self.seed_sequence = np.random.SeedSequence(seed)

@@ -201,7 +201,7 @@ def test_the_service_drives_a_fleet_as_the_comparison_does(tmp_path, fleet, rule
     journal = Journal(config.journal)
     core = ServiceCore(config, journal, out, clock=lambda: now[0])
     mavs = {v: M.MAVLink(None, srcSystem=v, srcComponent=M.MAV_COMP_ID_AUTOPILOT1) for v in ids}
-    rovers = {v: RoverMotion(fleet.for_vehicle(v), vehicle=v, seed=vehicle_seed(seed, run, v).entropy) for v in ids}
+    rovers = {v: RoverMotion(fleet, vehicle=v, seed=vehicle_seed(seed, run, v).entropy) for v in ids}
     readings: dict[int, list] = {v: [] for v in ids}
     for v in ids:
         rovers[v].bearing_sinks.append(readings[v].append)
