@@ -8,10 +8,11 @@ Runs each strategy on a fleet's scenario twice, under the same noise run by run
 the service's rule (each vehicle plans seeing the targets of the vehicles that decided
 before it in the round, ``pending``) and with those targets ignored (``RunSpec.share_targets
 = False``: each vehicle plans as if alone on the shared estimate; a measurement, no rule the
-service runs). One JSON line: per strategy, the median final error of each (m), the paired
-median per-run ratio shared / alone with its bootstrap 95 % CI, the win rate of the shared
-rule, the two-sided Wilcoxon signed-rank p, Holm-adjusted over the strategies, and the
-verdict ("lower": the fleet rule localises better; CI excludes 1 and p (Holm) < 0.05).
+service runs). One JSON line: per strategy and checkpoint (steps/3, 2 steps/3, steps: the
+comparison's), the median error of each (m), the paired median per-run ratio shared / alone
+with its bootstrap 95 % CI, the win rate of the shared rule, the two-sided Wilcoxon
+signed-rank p, Holm-adjusted over the strategies at that checkpoint, and the verdict
+("lower": the fleet rule localises better; CI excludes 1 and p (Holm) < 0.05).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 
 from robustloc.sim.compare import run_specs
 from robustloc.sim.compare_run import COLUMNS, RunSpec
-from robustloc.sim.report import ALPHA
+from robustloc.sim.report import ALPHA, checkpoints
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.stats import holm, paired_comparison, verdict
 from robustloc.sim.strategies import parse_strategies
@@ -60,17 +61,20 @@ def main(argv=None) -> int:
     results = run_specs(specs, args.jobs)
     wall = time.perf_counter() - t0
     error = COLUMNS.index("error")
-    final = np.array([res.rows[-1][error] for res in results], dtype=float).reshape(len(names), 2, args.runs)
     rng = np.random.default_rng(np.random.SeedSequence([args.seed, 0xF1EE7]))
-    raw = {s: paired_comparison(final[j, 0], final[j, 1], rng) for j, s in enumerate(names)}
-    out = {}
-    for j, (s, p_holm) in enumerate(zip(names, holm([raw[s]["wilcoxon_p"] for s in names]))):
-        p = raw[s]
-        out[s] = {"median_error_shared": _r(np.median(np.where(np.isfinite(final[j, 0]), final[j, 0], np.inf))),
-                  "median_error_alone": _r(np.median(np.where(np.isfinite(final[j, 1]), final[j, 1], np.inf))),
-                  "median_ratio": _r(p["median_ratio"], 3), "median_ratio_ci": [_r(v, 3) for v in p["median_ratio_ci"]],
-                  "win_rate": _r(p["win_rate"], 3), "wilcoxon_p_holm": _r(p_holm, 6),
-                  "verdict": verdict(p["median_ratio_ci"], p_holm, ALPHA)}
+    out: dict = {s: {} for s in names}
+    for cp in checkpoints(steps):
+        err = np.array([res.rows[cp - 1][error] for res in results], dtype=float).reshape(len(names), 2, args.runs)
+        err = np.where(np.isfinite(err), err, np.inf)       # no estimate ranks as the worst error
+        raw = {s: paired_comparison(err[j, 0], err[j, 1], rng) for j, s in enumerate(names)}
+        for j, (s, p_holm) in enumerate(zip(names, holm([raw[s]["wilcoxon_p"] for s in names]))):
+            p = raw[s]
+            out[s][str(cp)] = {"median_error_shared": _r(np.median(err[j, 0])),
+                               "median_error_alone": _r(np.median(err[j, 1])),
+                               "median_ratio": _r(p["median_ratio"], 3),
+                               "median_ratio_ci": [_r(v, 3) for v in p["median_ratio_ci"]],
+                               "win_rate": _r(p["win_rate"], 3), "wilcoxon_p_holm": _r(p_holm, 6),
+                               "verdict": verdict(p["median_ratio_ci"], p_holm, ALPHA)}
     print(json.dumps({"scenario": scn.name, "vehicles": scn.n_vehicles, "runs": args.runs, "steps": steps,
                       "seed": args.seed, "jobs": args.jobs, "wall_seconds": round(wall, 1),
                       "shared_vs_alone": out}), flush=True)
