@@ -69,8 +69,8 @@ def main(argv=None) -> int:
         raw = {s: paired_comparison(err[j, 0], err[j, 1], rng) for j, s in enumerate(names)}
         for j, (s, p_holm) in enumerate(zip(names, holm([raw[s]["wilcoxon_p"] for s in names]))):
             p = raw[s]
-            out[s][str(cp)] = {"median_error_shared": _r(np.median(err[j, 0])),
-                               "median_error_alone": _r(np.median(err[j, 1])),
+            out[s][str(cp)] = {"median_error_shared": _r(np.median(err[j, 0]), 7),
+                               "median_error_alone": _r(np.median(err[j, 1]), 7),
                                "median_ratio": _r(p["median_ratio"], 3),
                                "median_ratio_ci": [_r(v, 3) for v in p["median_ratio_ci"]],
                                "win_rate": _r(p["win_rate"], 3), "wilcoxon_p_holm": _r(p_holm, 6),

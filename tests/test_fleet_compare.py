@@ -22,7 +22,7 @@ from robustloc.sim import compare_run
 from robustloc.sim.compare import compare
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunSpec, simulate_run, vehicle_seed
 from robustloc.sim.rover import LegKind, RoverMotion
-from robustloc.sim.scenarios import MAX_VEHICLES, PRESETS, Scenario, load_scenario
+from robustloc.sim.scenarios import MAX_VEHICLES, PRESETS, Scenario, VehicleStart, load_scenario
 
 FLEET = Path(__file__).resolve().parent.parent / "examples" / "scenarios" / "fleet-3.toml"
 
@@ -66,8 +66,23 @@ def test_bad_vehicles_are_one_line_config_errors(tmp_path, vehicles, message):
     with pytest.raises(ConfigError) as err:
         load_scenario(path)
     assert message in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+def test_a_fleet_built_in_python_is_checked_the_same_way():
+    two = PRESETS["paper-2016"].with_(vehicles=(VehicleStart((1, 1), 90),))
+    assert two.n_vehicles == 2 and two.start_headings == (0.0, math.pi / 2) and two.vehicles[0].start == (1.0, 1.0)
+    with pytest.raises(ConfigError, match="vehicle 2: start must differ from source"):
+        PRESETS["paper-2016"].with_(vehicles=(VehicleStart((0.0, 1.0)),))
+
+
+def test_a_vehicle_beyond_the_fleet_has_no_start(fleet):
+    for bad in (0, 4, True, 2.0):
+        with pytest.raises(ConfigError, match="has 3 vehicle"):
+            fleet.for_vehicle(bad)
     with pytest.raises(ConfigError, match="has 3 vehicle"):
-        load_scenario(FLEET).for_vehicle(4)
+        RoverMotion(fleet, vehicle=4)
+    assert RoverMotion(fleet, vehicle=3).true_pos.tolist() == list(fleet.vehicles[1].start)
+    assert RoverMotion(PRESETS["paper-2016"], vehicle=3).true_pos.tolist() == list(PRESETS["paper-2016"].start)
 
 
 def test_the_service_reads_a_fleet_file_as_its_mission_model():
