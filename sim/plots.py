@@ -3,8 +3,9 @@
 One map convention for every plan view, as a map: east (world y) to the right, north
 (world x) up, equal scales (:func:`map_axes`; DESIGN §2 frames: x north, y east).
 
-- ``trajectories.png`` (paper Fig. 1a): one panel per strategy, every run's path, the
-  median-error run in black; every panel shows the source and the start;
+- ``trajectories.png`` (paper Fig. 1a): one panel per strategy, every run's path (every
+  vehicle's, for a fleet), the median-error run in black; every panel shows the source and
+  the start(s);
 - ``error.png`` (paper Fig. 1b): source error against step, small multiples by family,
   each panel with the baseline's median and inter-quartile band and the oracle's median;
 - ``paired.png``: the per-run error ratio to the baseline at each checkpoint (median with
