@@ -187,19 +187,24 @@ class GraphEstimatorRecovery:
             why = "" if rise >= ENTRY_CHI2 else (f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} "
                                                  f"at x{f[0]:.2f} / x{f[1]:.2f} of the range")
         self._entry_try = (n, sol.source, cov_ml, why, bounded)
-        # the range floor's inputs, evaluated only when a rule asks for it (range_floor)
+        # the range floor's inputs, evaluated only when a rule asks for it (range_floor);
+        # none when the range is bounded at 1 sigma: the maximum likelihood is then the
+        # estimate, and the floor could not exceed its range
         self._range_floor = None
-        if why.startswith("range not yet resolved") and x is not None:
-            self._range_floor = ("pending", u[keep], m[keep], sig[keep], u[-1].copy(), sol.source, x)
+        if why.startswith("range not yet resolved") and not bounded and x is not None:
+            self._range_floor = ("pending", u[keep], m[keep], sig[keep], u[-1].copy(),
+                                 np.array(sol.source, dtype=float), np.array(x, dtype=float))
         return sol.source, cov_ml, why, tuple(int(i) for i in np.flatnonzero(gated))
 
     def _near_range(self, u, m, sig, origin, ml, estimate) -> tuple[np.ndarray, float] | None:
         """(origin, rho_low) when the range profile of the source-only maximum likelihood
         ``ml`` from ``origin`` rises by REPORT_CHI2 at the range of ``estimate`` (the
         pseudo-linear one, biased short at long range): rho_low is then a range from
-        ``origin`` inside which that profile is above REPORT_CHI2 (bisection in log range,
-        RANGE_FLOOR_STEPS profile evaluations; conservative: the near end of the 1-sigma
-        interval, to RANGE_FLOOR_STEPS halvings of the gap); else None."""
+        ``origin`` at which that profile still rises by REPORT_CHI2, found by bisection in
+        log range between the estimate's range and the maximum likelihood's (1 +
+        RANGE_FLOOR_STEPS profile evaluations; the near end of the one-sided 1-sigma
+        interval, kept on its near side: conservative); else None. The poses are held at
+        dead reckoning, as in the entry test."""
         c = self.config
         rho = float(np.hypot(*(np.asarray(ml, dtype=float) - origin)))
         lo = float(np.hypot(*(np.asarray(estimate, dtype=float) - origin))) / max(rho, 1e-12)
@@ -223,11 +228,12 @@ class GraphEstimatorRecovery:
         return np.asarray(origin, dtype=float).copy(), lo * rho
 
     def range_floor(self, position) -> float | None:
-        """Before the source enters: a distance from ``position`` the source is at least
-        at (1 sigma of the last entry test's range profile), when that profile says the
-        pseudo-linear estimate is too near; None otherwise (entered, no profile, or the
-        pseudo-linear range is plausible). From the profile's origin ``o``:
-        ``rho_low - |position - o|`` (the triangle inequality)."""
+        """Before the source enters: a distance from ``position`` the source is beyond at
+        one-sided 1 sigma (the last entry test's range profile), when that profile says the
+        pseudo-linear estimate is too near; None otherwise (entered, no profile, the range
+        bounded, or the pseudo-linear range plausible). From the profile's origin ``o``:
+        ``rho_low - |position - o|`` (the triangle inequality). Computed on the first call
+        after an entry test and kept (its value depends only on that test's data)."""
         f = self._range_floor
         if self._entered or f is None:
             return None

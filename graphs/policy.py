@@ -231,7 +231,7 @@ class Knowledge:
     pending: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     reference_range: float | None = None
     steps_left: int | None = None
-    #: before the source is estimated, a distance (m) it is at least at from ``current``
+    #: before the source is estimated, a distance (m) from ``current`` it is beyond at one-sided 1 sigma
     #: (the estimator's range profile, ``range_floor``), or None
     range_floor: float | None = None
     #: the arrays are the estimator's (finite float64, the shapes above; set by

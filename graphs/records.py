@@ -372,8 +372,8 @@ class EstimatorBase:
         return self._track(vehicle).poses[-1].copy()
 
     def range_floor(self, position) -> float | None:
-        """A distance (m) from ``position`` the source is known to be at least at, before it
-        is estimated, or None (this estimator has no range profile)."""
+        """Before the source is estimated, a distance (m) from ``position`` the source is
+        beyond at one-sided 1 sigma, or None (this estimator has no range profile)."""
         return None
 
     def observability(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:

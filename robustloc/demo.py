@@ -262,12 +262,16 @@ def register(sub: Any) -> None:
 def sigterm_as_ctrl_c() -> Iterator[None]:
     """Within the block SIGTERM raises KeyboardInterrupt, as Ctrl-C does, so a demo stopped
     by a supervisor (``kill``, ``timeout``, systemd) unwinds the same way: the service
-    stops, the sessions close and the Foxglove recording gets its summary and footer.
-    Only the main thread can take signals; elsewhere nothing changes."""
+    stops, the sessions close and the Foxglove recording gets its summary and footer. A
+    second SIGTERM while it unwinds is ignored. Only the main thread can take signals; elsewhere nothing changes."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    def once(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)   # a second SIGTERM must not cut the unwinding
+        signal.default_int_handler(signum, frame)
+
+    previous = signal.signal(signal.SIGTERM, once)
     try:
         yield
     finally:

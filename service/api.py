@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from robustloc.errors import ConfigError, RobustlocError, StorageError
+from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT
 from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.service.vehicles import NOT_READY_COMMANDS, Control, Link, Mission
@@ -100,6 +101,10 @@ class ServiceApi:
         vs = next((vs for vs in self.vehicles.values() if vs.registered and vs.telemetry), None)
         if vs is None:
             return
+        if parse_rule(new.criterion).family == "adaptive":
+            # the estimator's range floor is computed once per entry test and kept: its cost
+            # is not a plan's, and a second identical request must get the same answer
+            self.est.range_floor(self.est.pose(vs.vehicle))
         t0 = time.thread_time()
         try:
             self.plan(vs, config=new, rng=np.random.default_rng(0))

@@ -143,8 +143,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
 
     def publish_suppressed(self) -> None:
         """Publish the refusals coalesced so far once their key's interval has passed (from
-        :meth:`tick`): the count of each and its newest reason reach diagnostics within
-        ``diagnostics_interval`` s of the burst, however long it lasts."""
+        :meth:`tick`): the count of each and its newest reason reach diagnostics about
+        ``diagnostics_interval`` s after the burst (plus the worker's tick, or the update it
+        is running), however long it lasts."""
         now = self.clock()
         if any(now - self._diagnosed.get(k, -math.inf) >= self.diagnostics_interval for k in self._suppressed):
             self.publish_diagnostics()

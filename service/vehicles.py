@@ -608,6 +608,8 @@ class VehicleControl:
         watching; the mission stays running in the journal and a restart resumes it."""
         if self.mission in (Mission.RUNNING, Mission.PAUSED):
             self._end_of_mission("service shutting down")
+        if self._suppressed:       # the coalesced refusals' counts, before the outputs close
+            self.publish_diagnostics()
 
     def _commanding(self, vs: VehicleState) -> bool:
         """The service drives ``vs`` now (or is configuring it to): a change it did not make is an

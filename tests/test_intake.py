@@ -188,3 +188,47 @@ def test_a_valid_change_the_planner_cannot_run_is_rolled_back_and_journaled_as_r
         again = ServiceCore(ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False), j,
                             Outputs(), clock=lambda: 10.0)
         assert again.config.candidates == 900 and again.counters["restore.config_refused"] == 0
+
+
+def test_a_config_trial_does_not_pay_for_the_estimators_range_floor(tmp_path, monkeypatch):
+    """The trial plan of a change to an adaptive rule is timed against PLAN_CPU_LIMIT; the
+    estimator's range floor (computed once per entry test, then kept) is not a plan's cost.
+    With a floor that costs more than the limit, the change is accepted at once, not
+    refused and then accepted when sent again."""
+    import json
+    import math
+    import time
+
+    from robustloc.graphs import graph_recovery
+    from robustloc.service.config import PLAN_CPU_LIMIT
+
+    real = graph_recovery.GraphEstimatorRecovery._near_range
+    calls = []
+
+    def slow(self, *args):
+        calls.append(1)
+        t0 = time.thread_time()
+        while time.thread_time() - t0 < 1.5 * PLAN_CPU_LIMIT:
+            pass
+        return real(self, *args)
+
+    monkeypatch.setattr(graph_recovery.GraphEstimatorRecovery, "_near_range", slow)
+    core, journal = _core(tmp_path)
+    try:
+        rng = np.random.default_rng(1)
+        src, pos = np.array([0.0, 100.0]), np.zeros(2)    # a far source: its range is not resolved
+        est = core.est
+        for _ in range(30):
+            for _ in range(5):
+                est.add_bearing(1, math.atan2(src[1] - pos[1], src[0] - pos[0]) + rng.uniform(-0.17, 0.17), sigma=0.1)
+            core.snapshot = est.update()
+            d = 0.02 * np.array([math.cos(0.3), math.sin(0.3)])
+            est.add_odometry(1, d)
+            pos = pos + d
+        core.snapshot = est.update()
+        assert not core.snapshot.observable and est._range_floor is not None and est._range_floor[0] == "pending"
+        reply = core.request("config", json.dumps({"criterion": "adaptive-d"}).encode())
+        assert reply["ok"] is True, reply
+        assert core.config.criterion == "adaptive-d" and calls == [1]
+    finally:
+        journal.close()

@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import threading
@@ -27,7 +26,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import free_port, journal_mission_state, wait_until
+from conftest import free_port, journal_event_count, journal_mission_state, wait_until
 from test_service import PAPER
 
 from robustloc.bridges import keys
@@ -320,17 +319,6 @@ def test_three_hosts_in_network_namespaces_joined_only_through_a_router(tmp_path
     assert est["step"] == timed[-1][1].step and est["source"] == [float(c) for c in timed[-1][1].source]
 
 
-def _journaled_bearings(journal: Path) -> int:
-    """Bearings in a journal, read-only beside the service writing it (0 before it exists)."""
-    if not journal.exists():
-        return 0
-    try:
-        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
-            return db.execute("SELECT COUNT(*) FROM events WHERE kind='bearing'").fetchone()[0]
-    except sqlite3.Error:
-        return 0
-
-
 #: run in a host's namespace: exit 0 once the vehicle's liveliness token is seen (argv[3]
 #: "alive") or no longer seen ("gone") through the session of config file argv[1], 1 on timeout
 WATCH_LIVELINESS = """
@@ -386,9 +374,9 @@ def test_a_cut_between_two_routers_mid_mission_loses_nothing_and_the_mission_com
         procs[-1].wait_for("robustloc serve: prefix")
         procs.append(hosts.run("vehicle", "sim", "--zenoh-config", veh_conf, "--prefix", FLEET, "--seed", "5"))
         assert _liveliness(hosts, "operator", op_conf, vehicle_token, "alive"), "the vehicle never reached the operator"
-        assert wait_until(lambda: _journaled_bearings(journal) >= 3, 60, 0.1), "the mission did not start"
+        assert wait_until(lambda: journal_event_count(journal, "bearing") >= 3, 60, 0.1), "the mission did not start"
         hosts.link("vehicle", up=False)   # the routers' only link
-        cut_at = _journaled_bearings(journal)
+        cut_at = journal_event_count(journal, "bearing")
         status = {}
 
         def vehicle_lost() -> bool:
@@ -396,7 +384,7 @@ def test_a_cut_between_two_routers_mid_mission_loses_nothing_and_the_mission_com
             return 1 in status["health"]["vehicles_lost"]
         assert wait_until(vehicle_lost, 60, 0.5), status.get("health")
         assert _liveliness(hosts, "operator", op_conf, vehicle_token, "gone"), "the routers' session outlived the cut"
-        assert journal_mission_state(journal) == "running" and _journaled_bearings(journal) < steps + 1
+        assert journal_mission_state(journal) == "running" and journal_event_count(journal, "bearing") < steps + 1
         hosts.link("vehicle", up=True)
         assert _liveliness(hosts, "operator", op_conf, vehicle_token, "alive"), "the routers did not relink"
         assert wait_until(lambda: journal_mission_state(journal) == "completed", 120, 0.2), \
