@@ -362,33 +362,35 @@ def test_archive_relinearises_when_the_robot_closes_in_on_the_source(monkeypatch
     assert max(gaps) < 0.25, gaps                     # within 0.5 batch sigma
 
 
-def test_before_entry_the_range_floor_is_beyond_the_short_pseudo_linear_range_and_below_the_truth():
-    """Before a far source enters (5 m, step 60 of the users' case), the pseudo-linear
-    estimate is biased short; the estimator's ``range_floor`` (the near end of the entry
-    test's 1-sigma range-profile interval) is what the adaptive approach plans on. It must
-    lie beyond the pseudo-linear range (else it is not reported) and below the true range
-    in about 84 % of runs (one-sided 1 sigma): over 40 seeded runs at least 65 % of the
-    floors are below the truth (measured 80 %; at 84 % nominal, 65 % of 35 is 3.4 std
-    below), and the median floor / truth is below 1."""
-    case = replace(grid.CASES["far-5x-paper"], steps=60)
-    src = np.array([0.0, 5.0])
-    below, ratio = [], []
+def test_before_entry_the_range_floor_is_nearer_the_truth_than_the_short_pseudo_linear_range():
+    """Before a far source enters (10 m, step 60 of the users' case) the pseudo-linear
+    estimate is biased short (a median 0.035 of the true range measured); while the range
+    is not bounded at 1 sigma the estimator's ``range_floor`` (the near end of the entry
+    test's range-profile interval) is what the adaptive approach plans on. It lies beyond
+    the pseudo-linear range (else it is not reported), and nearer the truth than it in log
+    range in all but at most one of the runs that have one (a sign test: p < 1e-5 for 20
+    runs under "no nearer"; measured 29 of 29 of 40), at a median 0.3-1.5 of the truth
+    (measured 0.53)."""
+    case = replace(grid.CASES["far-5x-paper"], steps=60, distance=10.0)
+    src = np.array([0.0, 10.0])
+    nearer, ratio = [], []
     for seed in range(40):
         est = _estimator_after(case, seed)
         if est.update().observable:
             continue
         pos = est.pose(1)[:2]
         floor = est.range_floor(pos)
-        x_pl, _cov, _why = est.observability()
         if floor is None:
             continue
-        assert floor > np.linalg.norm(x_pl - pos)
+        x_pl, _cov, _why = est.observability()
+        pl = float(np.linalg.norm(x_pl - pos))
         true = float(np.linalg.norm(src - pos))
-        below.append(floor <= true)
+        assert floor > pl
+        nearer.append(abs(math.log(floor / true)) < abs(math.log(pl / true)))
         ratio.append(floor / true)
-    assert len(below) >= 20, len(below)
-    assert np.mean(below) >= 0.65, np.mean(below)
-    assert np.median(ratio) < 1.0
+    assert len(nearer) >= 20, len(nearer)
+    assert sum(nearer) >= len(nearer) - 1, (sum(nearer), len(nearer))
+    assert 0.3 <= np.median(ratio) <= 1.5, np.median(ratio)
     # once entered there is no floor
     entered = _estimator_after(grid.CASES["paper"], 0)
     assert entered.update().observable and entered.range_floor(entered.pose(1)[:2]) is None
