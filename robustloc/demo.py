@@ -10,9 +10,13 @@ MAVLink over Zenoh exactly as it would drive ArduPilot; the demo itself only wat
 ``<prefix>/estimate`` (progress) and ``<prefix>/sim/truth`` (ground truth, for the
 plot), which the service never reads.
 
+A fleet scenario (``vehicles = [...]``) runs every one of its vehicles, each a SITL rover
+at its own start, all planned by the one service.
+
 Outputs in ``out``: ``trajectory.png``, ``result.json``
-(``{"steps", "error", "criterion", "wall_s", ...}``), ``journal.db`` and ``vehicle-1.tlog``
-(the MAVLink traffic both ways, as MAVProxy logs it: ``mavlogdump.py``, MAVExplorer).
+(``{"steps", "error", "criterion", "wall_s", ...}``), ``journal.db`` and ``vehicle-<id>.tlog``
+for each vehicle (the MAVLink traffic both ways, as MAVProxy logs it: ``mavlogdump.py``,
+MAVExplorer).
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import socket
 import sys
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
@@ -113,9 +117,10 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
     """Run the mission of ``opts``; ``view``: a started live view, fed with the service's
     outputs, the truth and the camera frames."""
     scenario = load_scenario(opts.scenario)
+    vehicles = tuple(range(1, scenario.n_vehicles + 1))    # a fleet scenario's every vehicle
     journal = opts.out / "journal.db"
     # validated before anything is written
-    config = ServiceConfig(prefix=opts.prefix, vehicles=(1,), scenario=opts.scenario, criterion=opts.criterion,
+    config = ServiceConfig(prefix=opts.prefix, vehicles=vehicles, scenario=opts.scenario, criterion=opts.criterion,
                            candidates=opts.candidates, estimator=opts.estimator, guard=opts.guard,
                            max_steps=opts.steps, journal=str(journal),
                            plan_candidates=0 if view is None else FAN_CANDIDATES)
@@ -130,7 +135,8 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
     progress_lock = threading.Lock()
     bar = None
     if not opts.quiet:
-        bar = tqdm(total=opts.steps, desc="mission steps", unit="step", disable=not sys.stderr.isatty())
+        bar = tqdm(total=opts.steps * len(vehicles), desc="mission steps", unit="step",
+                   disable=not sys.stderr.isatty())
 
     t0 = time.monotonic()
     svc_session = open_session(ZenohSettings(listen=(endpoint,)))
@@ -156,17 +162,17 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                 svc_session.declare_subscriber(keys.sim_truth(opts.prefix), on_truth)]
         if view is not None:
             subs += subscribe_view(view, svc_session, opts.prefix, service=False)
-        bridge = None
-        sim = SitlVehicle(scenario, SitlConfig(vehicle=1, seed=opts.seed, lockstep=True, prefix=opts.prefix,
-                                               camera=opts.camera, goniometer=not opts.camera),
-                          session=veh_session)
-        if opts.camera:
-            bridge = VisionBridge(veh_session, 1, opts.prefix)
+        sims = [SitlVehicle(scenario, SitlConfig(vehicle=v, seed=opts.seed, lockstep=True, prefix=opts.prefix,
+                                                 camera=opts.camera, goniometer=not opts.camera),
+                            session=veh_session) for v in vehicles]
+        bridges = [VisionBridge(veh_session, v, opts.prefix) for v in vehicles] if opts.camera else []
         svc = Service(config, session=svc_session, tlog_dir=opts.out)
         if view is not None:
             svc.add_listener(view.publish)
         with svc:
-            with sim:
+            with ExitStack() as running:
+                for sim in sims:
+                    running.enter_context(sim)
                 deadline = time.monotonic() + opts.timeout
                 done_steps = 0
                 while time.monotonic() < deadline:
@@ -181,7 +187,7 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                     if svc.error is not None:
                         raise RobustlocError(f"service worker died: {svc.error}")
                 state = svc.snapshot()
-        if bridge is not None:
+        for bridge in bridges:
             bridge.close()
         for s in subs:
             s.undeclare()
@@ -217,15 +223,21 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
 
     fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
     # world frame: x north, y east; plotted as a map, east to the right, north up (sim.plots.map_axes)
-    pts = [(r["x"], r["y"]) for r in result.truth if "x" in r]
-    bel = [tuple(r["believed"][:2]) for r in result.truth if "believed" in r]
-    if pts:
-        a = np.asarray(pts)
-        ax.plot(a[:, 1], a[:, 0], "-", color="C0", lw=1.5, label="true path")
-    if bel:
-        b = np.asarray(bel)
-        ax.plot(b[:, 1], b[:, 0], "--", color="C7", lw=1.0, label="odometry belief")
-    ax.plot(scenario.start[1], scenario.start[0], "ks", label="start")
+    ids = sorted({int(r.get("vehicle", 1)) for r in result.truth})
+    for i, v in enumerate(ids):
+        rows = [r for r in result.truth if int(r.get("vehicle", 1)) == v]
+        pts = [(r["x"], r["y"]) for r in rows if "x" in r]
+        bel = [tuple(r["believed"][:2]) for r in rows if "believed" in r]
+        name = "" if len(ids) == 1 else f" {v}"
+        if pts:
+            a = np.asarray(pts)
+            ax.plot(a[:, 1], a[:, 0], "-", color=f"C{i % 10}", lw=1.5, label=f"true path{name}")
+        if bel:
+            b = np.asarray(bel)
+            ax.plot(b[:, 1], b[:, 0], "--", color="C7", lw=1.0, label="odometry belief" if i == 0 else None)
+    for n in range(1, scenario.n_vehicles + 1):
+        start = scenario.for_vehicle(n).start
+        ax.plot(start[1], start[0], "ks", label="start" if n == 1 else None)
     ax.plot(result.source[1], result.source[0], "r*", ms=14, label="true source")
     if result.estimate is not None:
         ax.plot(result.estimate[1], result.estimate[0], "x", color="C2", ms=10, mew=2, label="estimate")

@@ -12,6 +12,7 @@ import threading
 from pathlib import Path
 
 import jsonschema
+import pytest
 from conftest import wait_until
 from mcap.reader import make_reader
 from pymavlink import mavutil
@@ -123,3 +124,26 @@ def test_demo_writes_vehicle_1_tlog(tmp_path):
     assert main(["demo", "--steps", "3", "--out", str(out), "--quiet"]) == 0
     targets = dump(out / "vehicle-1.tlog", "SET_POSITION_TARGET_LOCAL_NED")
     assert len(targets) >= 3
+
+
+def test_demo_on_a_fleet_scenario_runs_every_vehicle(tmp_path):
+    """``robustloc demo --scenario fleet-3.toml``: three SITL rovers, each from its own start,
+    one service planning them all; a tlog per vehicle with its targets, every vehicle's
+    steps counted, and the truth of each vehicle starting at its scenario start."""
+    import json
+
+    from robustloc.sim.scenarios import load_scenario
+
+    from robustloc.demo import DemoOptions, run_demo_mission
+
+    fleet = Path(__file__).resolve().parent.parent / "examples" / "scenarios" / "fleet-3.toml"
+    scenario = load_scenario(fleet)
+    out = tmp_path / "demo"
+    result = run_demo_mission(DemoOptions(out=out, steps=4, scenario=str(fleet), quiet=True))
+    assert result.completed and result.steps == 4 * scenario.n_vehicles == 12
+    assert json.loads((out / "result.json").read_text())["steps"] == 12
+    for v in range(1, scenario.n_vehicles + 1):
+        assert len(dump(out / f"vehicle-{v}.tlog", "SET_POSITION_TARGET_LOCAL_NED")) >= 4, v
+        first = next(r for r in result.truth if r["vehicle"] == v)
+        assert (first["x"], first["y"]) == pytest.approx(scenario.for_vehicle(v).start, abs=1e-9), v
+    assert (out / "trajectory.png").stat().st_size > 0
