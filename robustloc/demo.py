@@ -248,7 +248,9 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
     map_axes(ax)
     ax.set_aspect("equal", adjustable="datalim")
     err = "-" if result.error is None else f"{result.error:.4f} m"
-    ax.set_title(f"robustloc demo: {scenario.name}, {result.criterion}, {result.steps} steps, error {err}")
+    n = scenario.n_vehicles
+    steps = f"{result.steps} steps" if n == 1 else f"{result.steps // n} steps x {n} vehicles"
+    ax.set_title(f"robustloc demo: {scenario.name}, {result.criterion}, {steps}, error {err}")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()

@@ -95,8 +95,8 @@ def run(args: argparse.Namespace) -> int:
         if args.signing_key:
             signing = SigningConfig(key_file=args.signing_key, allow_unsigned=frozenset(args.allow_unsigned))
         vehicle = SitlVehicle(scenario, config, session=session, signing=signing)
-        logger.info("sim: vehicle %d, scenario %s, %s, seed entropy %d", args.vehicle, scenario.name,
-                    "lockstep" if args.lockstep else "realtime", vehicle.rover.seed_sequence.entropy)
+        logger.info("sim: vehicle %d, scenario %s, %s, seed %s (noise entropy %s)", args.vehicle, scenario.name,
+                    "lockstep" if args.lockstep else "realtime", vehicle.rover.seed, vehicle.rover.seed_sequence.entropy)
         previous = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
                 start = vehicle.rover.scenario.start   # a fleet's scenario: this vehicle's
                 print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}, start {start[0]:g}, "
                       f"{start[1]:g}) running, seed "
-                      f"{vehicle.rover.seed_sequence.entropy} (--seed reruns it), prefix {args.prefix}; "
+                      f"{vehicle.rover.seed} (--seed reruns it), prefix {args.prefix}; "
                       f"{where}; Ctrl-C to stop", flush=True)
                 stop.wait(args.duration)
         finally:

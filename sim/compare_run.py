@@ -24,7 +24,7 @@ motion draw) and takes its bearing, and the estimator gets every vehicle's odome
 bearing and makes **one** update. A row is a round: the fleet's source estimate, error,
 NEES and the bounds (CRLB and info bound over every vehicle's true positions); its robot
 columns are vehicle 1's; :attr:`RunResult.paths` has every vehicle's (:data:`PATH_COLUMNS`).
-With one vehicle the loop is the one-robot run it always was, row for row.
+With one vehicle the loop is the one-robot run, row for row (tests/compare_reference.py).
 
 Randomness: the run's :class:`numpy.random.SeedSequence` is ``SeedSequence([seed, run])``;
 ``sim.sensors.noise_streams`` spawns three independent streams from it (motion, bearing,
@@ -47,7 +47,7 @@ from robustloc.graphs.models import azimuth_gradient, wrap_angle
 from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
 from robustloc.sim.oracle import info_bound, is_oracle, oracle_heading, oracle_horizon
 from robustloc.sim.scenarios import Scenario
-from robustloc.sim.sensors import Goniometer, noise_streams
+from robustloc.sim.sensors import Goniometer, fleet_seed, noise_streams
 
 #: runs.csv columns, in order. Units: m, rad; ``crlb`` = sqrt(tr(J^-1)) m and ``info_bound`` =
 #: det(J)^(-1/4) m (sim.oracle.info_bound) of the known-position Fisher information J of the
@@ -104,7 +104,7 @@ def vehicle_seed(seed: int, run: int, vehicle: int) -> np.random.SeedSequence:
     """Vehicle ``vehicle``'s seed sequence in run ``run``: the run's (:func:`run_seed`) for
     vehicle 1, ``SeedSequence([seed, run, vehicle])`` for the others (a SITL rover seeded so
     meets the same noise)."""
-    return run_seed(seed, run) if vehicle == 1 else np.random.SeedSequence([int(seed), int(run), int(vehicle)])
+    return fleet_seed([int(seed), int(run)], vehicle)
 
 
 class CrlbAccumulator:

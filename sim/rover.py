@@ -31,7 +31,7 @@ import numpy as np
 from robustloc.errors import InputError
 from robustloc.graphs.models import BearingNoise, MotionNoise, wrap_angle
 from robustloc.sim.scenarios import Scenario
-from robustloc.sim.sensors import BearingReading, CameraSensor, Goniometer, noise_streams
+from robustloc.sim.sensors import BearingReading, CameraSensor, Goniometer, fleet_seed, noise_streams
 
 logger = logging.getLogger(__name__)
 
@@ -91,7 +91,8 @@ class RoverMotion:
 
     ``seed`` seeds one :class:`numpy.random.SeedSequence` whose children feed the motion
     noise, the goniometer and the camera separately (:func:`noise_streams`), so
-    stationary bearings never shift the motion noise. ``camera``: None, True (the default
+    stationary bearings never shift the motion noise; a fleet's vehicle N > 1 seeds
+    ``[seed, 0, N]`` (:func:`fleet_seed`), so the rovers of one fleet do not share noise. ``camera``: None, True (the default
     camera model) or a camera model. Sinks are user code: one that raises is logged and
     counted in :attr:`sink_errors`, and the rover goes on.
     """
@@ -99,11 +100,15 @@ class RoverMotion:
     def __init__(self, scenario: Scenario, *, vehicle: int = 1, seed: int | None = None, camera: Any = None) -> None:
         if isinstance(vehicle, bool) or not isinstance(vehicle, int) or not 1 <= vehicle <= 255:
             raise InputError(f"vehicle must be a MAVLink system id in 1..255, got {vehicle!r}")
-        if scenario.n_vehicles > 1:   # a fleet's scenario: this vehicle's start (ConfigError beyond the fleet)
+        fleet = scenario.n_vehicles > 1
+        if fleet:   # a fleet's scenario: this vehicle's start (ConfigError beyond the fleet)
             scenario = scenario.for_vehicle(vehicle)
         self.scenario = scenario
         self.vehicle = vehicle
-        self.seed_sequence = np.random.SeedSequence(seed)
+        #: the seed that reruns this rover (``--seed``): the one given, else fresh entropy
+        self.seed = np.random.SeedSequence().entropy if seed is None else seed
+        # a fleet's vehicles draw independent noise (vehicle 1 the one-robot stream)
+        self.seed_sequence = fleet_seed(self.seed, vehicle) if fleet else np.random.SeedSequence(self.seed)
         self._motion_rng, gonio_rng, camera_rng = noise_streams(self.seed_sequence)
         self.goniometer = Goniometer(scenario.source, scenario.sensor_frame, gonio_rng)
         self.camera: CameraSensor | None = None

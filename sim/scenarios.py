@@ -28,7 +28,7 @@ TOML keys (all optional, defaults = paper-2016)::
 
 Vehicle 1 starts at ``start`` / ``start_heading_deg``; each entry of ``vehicles`` adds the
 next vehicle (2, 3, ...) with its own start (m, finite, off the source) and heading, so a
-file without ``vehicles`` is the one-robot scenario it always was. ``robustloc sim
+file without ``vehicles`` is a one-robot scenario. ``robustloc sim
 --vehicle N`` starts at the N-th start (:meth:`Scenario.for_vehicle`); the comparison drives
 the fleet in lockstep rounds (``sim.compare_run``).
 

@@ -60,6 +60,19 @@ def noise_streams(seed) -> tuple[np.random.Generator, np.random.Generator, np.ra
     return motion, bearing, spare
 
 
+def fleet_seed(seed, vehicle: int) -> np.random.SeedSequence:
+    """The seed sequence of vehicle ``vehicle`` of a fleet seeded ``seed``: ``SeedSequence(seed)``
+    for vehicle 1, ``SeedSequence([*seed, vehicle])`` for the others, an int S read as
+    ``[S, 0]`` (numpy gives ``S`` and ``[S, 0]`` the same streams). A fleet's vehicles so draw
+    independent noise, and vehicle v of a SITL fleet seeded S, or ``[S, run]``, meets the noise
+    of the comparison's vehicle v in run 0, or ``run`` (:func:`noise_streams`). ``seed`` None:
+    fresh entropy for each vehicle."""
+    if seed is None or vehicle == 1:
+        return np.random.SeedSequence(seed)
+    base = [int(seed), 0] if isinstance(seed, (int, np.integer)) else [int(c) for c in seed]
+    return np.random.SeedSequence([*base, int(vehicle)])
+
+
 class Goniometer:
     """Bearing sensor with the mission's bearing error (paper: uniform +-10 deg).
 

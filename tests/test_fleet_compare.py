@@ -216,7 +216,7 @@ def test_the_service_drives_a_fleet_as_the_comparison_does(tmp_path, fleet, rule
     journal = Journal(config.journal)
     core = ServiceCore(config, journal, out, clock=lambda: now[0])
     mavs = {v: M.MAVLink(None, srcSystem=v, srcComponent=M.MAV_COMP_ID_AUTOPILOT1) for v in ids}
-    rovers = {v: RoverMotion(fleet, vehicle=v, seed=vehicle_seed(seed, run, v).entropy) for v in ids}
+    rovers = {v: RoverMotion(fleet, vehicle=v, seed=(seed, run)) for v in ids}   # each derives its own (fleet_seed)
     readings: dict[int, list] = {v: [] for v in ids}
     for v in ids:
         rovers[v].bearing_sinks.append(readings[v].append)

@@ -147,3 +147,8 @@ def test_demo_on_a_fleet_scenario_runs_every_vehicle(tmp_path):
         first = next(r for r in result.truth if r["vehicle"] == v)
         assert (first["x"], first["y"]) == pytest.approx(scenario.for_vehicle(v).start, abs=1e-9), v
     assert (out / "trajectory.png").stat().st_size > 0
+    # each rover draws its own bearing noise: the errors of the first bearings differ
+    errors = {v: [r["bearing"]["measured"] - r["bearing"]["true"] for r in result.truth
+                  if r["vehicle"] == v and "bearing" in r][:4] for v in range(1, scenario.n_vehicles + 1)}
+    assert all(len(e) == 4 for e in errors.values()), errors
+    assert errors[1] != errors[2] and errors[2] != errors[3] and errors[1] != errors[3], errors

@@ -71,3 +71,30 @@ def test_a_vehicle_beyond_the_fleet_is_refused_in_one_line(capsys):
                  "--vehicle", "4", "--scenario", str(FLEET)]) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "has 3 vehicle(s): no vehicle 4" in err, err
+
+
+def test_a_fleets_rovers_draw_independent_noise_and_meet_the_comparisons():
+    """With one ``--seed`` for every rover of a fleet scenario, vehicle 1 draws the one-robot
+    rover's noise and vehicle N > 1 its own: that of the comparison's vehicle N in run 0
+    (``compare_run.vehicle_seed``); a one-robot scenario is unchanged for every system id."""
+    import numpy as np
+
+    from robustloc.sim.compare_run import vehicle_seed
+    from robustloc.sim.scenarios import load_scenario
+
+    fleet = load_scenario(Path(__file__).resolve().parent.parent / "examples" / "scenarios" / "fleet-3.toml")
+    one = RoverMotion(PRESETS["paper-2016"], seed=7)
+
+    def draws(ss):   # from a fresh copy: spawning children advances a SeedSequence
+        return [g.random(4).tolist() for g in noise_streams(np.random.SeedSequence(ss.entropy))[:2]]
+
+    firsts = {v: draws(RoverMotion(fleet, vehicle=v, seed=7).seed_sequence) for v in (1, 2, 3)}
+    assert firsts[1] == draws(one.seed_sequence) == draws(vehicle_seed(7, 0, 1))
+    for v in (2, 3):
+        assert firsts[v] == draws(vehicle_seed(7, 0, v)) and firsts[v] != firsts[1]
+    assert firsts[2] != firsts[3]
+    assert RoverMotion(fleet, vehicle=2, seed=7).seed == 7
+    again = RoverMotion(fleet, vehicle=3)          # fresh entropy, and its printed seed reruns it
+    assert draws(RoverMotion(fleet, vehicle=3, seed=again.seed).seed_sequence) == draws(again.seed_sequence)
+    assert draws(RoverMotion(PRESETS["paper-2016"], vehicle=2, seed=7).seed_sequence) == draws(one.seed_sequence)
+    assert np.isfinite(firsts[2][0]).all()
