@@ -320,8 +320,8 @@ def _run_demo(args: argparse.Namespace) -> int:
         result = run_demo_mission(opts, view)
         print(result.table())
         if view.port is not None:
-            print(f"robustloc demo: the live view stays on {view.url}; Ctrl-C to stop", flush=True)
-            try:
+            try:   # from the line on: a stop the moment a reader sees it is the awaited one
+                print(f"robustloc demo: the live view stays on {view.url}; Ctrl-C to stop", flush=True)
                 threading.Event().wait()
             except KeyboardInterrupt:
                 pass
