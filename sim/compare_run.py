@@ -218,11 +218,10 @@ def simulate_run(spec: RunSpec) -> RunResult:
     crash = ""
     alpha = [float(est.pose(v)[2]) for v in ids]
     for k in range(1, spec.steps + 1):
-        decisions, pending = [], []
+        decisions, pending, moves = [], [], []
         for i in range(n):        # each vehicle in turn, seeing the targets decided before it this round
             if oracle:
-                info = crlb.with_bearings([u_true[j] + step * np.array([math.cos(alpha[j]), math.sin(alpha[j])])
-                                           for j in range(i)] if spec.share_targets else ())
+                info = crlb.with_bearings([u_true[j] + moves[j] for j in range(i)] if spec.share_targets else ())
                 dec = oracle_heading(info, src, u_true[i], step=step, bearing_std=scn.bearing_std,
                                      initial_range=initial_range[i],
                                      horizon=oracle_horizon(spec.strategy, spec.steps - k + 1),
@@ -235,8 +234,9 @@ def simulate_run(spec: RunSpec) -> RunResult:
                 dec = Decision(alpha[i], math.nan, "", "estimator-crash")
             alpha[i] = dec.heading
             decisions.append(dec)
-            # its target, as the service takes it: the believed (dead-reckoned) position plus a step
-            pending.append(believed[i] + step * np.array([math.cos(alpha[i]), math.sin(alpha[i])]))
+            moves.append(step * np.array([math.cos(alpha[i]), math.sin(alpha[i])]))   # the commanded step
+            # its target, as the service takes it: the believed (dead-reckoned) position plus the step
+            pending.append(believed[i] + moves[i])
         measured = []
         for i in range(n):        # every vehicle moves (its own motion draw), then takes its bearing
             r_true, a_true = motion.sample(streams[i][0], alpha[i], step)
@@ -248,7 +248,7 @@ def simulate_run(spec: RunSpec) -> RunResult:
         if not crash:
             try:
                 for i in range(n):
-                    est.add_odometry(i + 1, step * np.array([math.cos(alpha[i]), math.sin(alpha[i])]), alpha[i])
+                    est.add_odometry(i + 1, moves[i], alpha[i])
                     est.add_bearing(i + 1, measured[i], frame=frame)
                 snap = est.update()       # one update per round, as the service's flush
             except (RobustlocError, RuntimeError, IndexError, ValueError) as exc:
