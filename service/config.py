@@ -97,6 +97,7 @@ class ServiceConfig:
     system_id: int = SERVICE_SYSTEM_ID      # our MAVLink system id: not a ground station's 255
     component_id: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER (a companion computer)
     autostart: bool = True                  # start the mission as soon as a vehicle is ready
+    rounds: bool = False                    # a fleet in lockstep rounds: the update waits for every driven vehicle's report
     on_complete: str = "hold"               # at the mission's end (and on shutdown): hold | disarm | rtl | none
     auto_resume_after_own_failsafe: bool = False   # re-take a vehicle that failsafed while its link was lost
     signing_key: str = ""                   # path to a 32-byte MAVLink 2 key file (0600); "" = off

@@ -183,9 +183,34 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                 if vs.phase in (Phase.IDLE, Phase.COMPLETING) and vs.link == Link.READY and vs.telemetry
                 and self._looked(vs, now, staged=True)}
 
-    def flush(self, now: float) -> None:
+    def _round_open(self, now: float, steps: bool = True) -> bool:
+        """``rounds``: the coming update (and any plan) waits for a vehicle the service drives
+        that has not reported this round: ``steps``, one with a target out and no completing
+        bearing staged (the tick's arrival and bearing timeouts bound that wait); or, until
+        ``bearing_timeout`` s after the first vehicle became ready, one not yet ready or
+        without its first look. Then every vehicle decides in turn on the update of the whole
+        round, as the comparison's lockstep rounds (sim.compare_run)."""
+        if not self.config.rounds or self.mission != Mission.RUNNING:
+            return False
+        first_ready = min((vs.ready_wall for vs in self.vehicles.values() if vs.link == Link.READY), default=now)
+        looks = now - first_ready <= self.config.bearing_timeout
+        for vs in self.vehicles.values():
+            if vs.control != Control.SERVICE or vs.phase in (Phase.DONE, Phase.OUT) \
+                    or vs.link in (Link.LOST, Link.REBOOTED):
+                continue
+            if steps and vs.phase in (Phase.MOVING, Phase.AWAITING_BEARING) and vs.link == Link.READY:
+                return True
+            if looks and vs.phase == Phase.IDLE and (vs.link != Link.READY or (
+                    vs.bearings_used == 0 and vs.last_bearing_time == -math.inf)):
+                return True
+        return False
+
+    def flush(self, now: float, force: bool = False) -> None:
         """Apply the staged events, run one estimator update, plan every idle vehicle (in
         turn, each seeing the others' pending moves), and only then publish and command.
+        With ``rounds`` the staged events wait until the round is complete
+        (:meth:`_round_open`; ``force``: not) and go in vehicle by vehicle, in the order of
+        ``vehicles`` (each vehicle's in the order they came).
 
         Write-ahead with the fsync off the critical path: the staged events and the update
         marker (with the planning inputs, :meth:`_plan_from`) are made durable by the
@@ -196,11 +221,15 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         (:meth:`_replan`). A crash before the write leaves no trace outside."""
         if not self._staged:
             return
+        if not force and self._round_open(now):
+            return
         received, self._received = self._received, None
         t0 = time.perf_counter()
         if received is not None:
             self.timings["ingest_ms"] = 1e3 * (t0 - received)
         staged, self._staged = self._staged, []
+        if self.config.rounds:   # a round's reports vehicle by vehicle, whatever order they came in
+            staged.sort(key=lambda e: self.config.vehicles.index(e[1]))
         n_bearings = sum(1 for kind, _v, _e in staged if kind == "bearing")
         marker: dict[str, Any] = {"bearings": n_bearings}
         plan_from = self._plan_from(now)
@@ -274,9 +303,12 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         return self.config.arrival_tolerance or 0.1 * self._step()
 
     def _can_plan(self, vs: VehicleState, now: float) -> bool:
+        # with rounds, nothing is planned beside a round held open (its flush plans them all)
+        # nor before every vehicle's first look (the first round)
         return (vs.phase == Phase.IDLE and vs.link == Link.READY and vs.control == Control.SERVICE
                 and self.mission == Mission.RUNNING and bool(vs.telemetry)
-                and self._looked(vs, now))
+                and self._looked(vs, now)
+                and not (self.config.rounds and (self._staged or self._round_open(now, steps=False))))
 
     def _looked(self, vs: VehicleState, now: float, staged: bool = False) -> bool:
         """The vehicle's first look before its first move: the estimator has a bearing of

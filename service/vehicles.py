@@ -605,7 +605,10 @@ class VehicleControl:
     def shutdown(self) -> None:
         """The service is stopping (SIGTERM, Ctrl-C): a running mission's vehicles get the
         ``on_complete`` action, so none is left driving toward a target with nobody
-        watching; the mission stays running in the journal and a restart resumes it."""
+        watching; the mission stays running in the journal and a restart resumes it. A round
+        held open (``rounds``) is journaled first."""
+        if self._staged:
+            self.flush(self.clock(), force=True)
         if self.mission in (Mission.RUNNING, Mission.PAUSED):
             self._end_of_mission("service shutting down")
         if self._suppressed:       # the coalesced refusals' counts, before the outputs close
