@@ -8,13 +8,16 @@ lockstep SITL rover seeded ``[seed, run]`` over real Zenoh sessions on 127.0.0.1
 MAVLink, and the comparison simulates its run ``run`` of the same scenario and seed
 (``sim.compare_run.simulate_run``, the same estimator settings). Both take headings with
 ``graphs.policy.next_heading``; what differs is MAVLink's float32 positions in the SITL.
-Prints one line per pair and, last, one JSON object ``{"max_heading_diff_rad",
-"max_final_estimate_diff_m", "pairs"}``.
+A fleet's scenario (``--scenario examples/scenarios/fleet-3.toml``): one SITL rover per
+vehicle, each on its own Zenoh session, and the service in ``rounds`` (the comparison's
+lockstep rounds); every vehicle's headings are compared. Prints one line per pair and,
+last, one JSON object ``{"max_heading_diff_rad", "max_final_estimate_diff_m", "pairs"}``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import tempfile
@@ -26,31 +29,37 @@ from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.demo import free_tcp_port
 from robustloc.service.journal import Journal
-from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
+from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunSpec, simulate_run
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 
-def served(scenario_name: str, rule: str, seed: int, run: int, steps: int, tmp: Path) -> tuple[list[float], list[float]]:
-    """(headings the service journaled, its final source estimate)."""
+def served(scenario_name: str, rule: str, seed: int, run: int, steps: int, tmp: Path) -> tuple[dict, list[float]]:
+    """({vehicle: headings the service journaled, in order}, its final source estimate)."""
     scenario = load_scenario(scenario_name)
-    config = ServiceConfig(vehicles=(1,), max_steps=steps, criterion=rule, scenario=scenario_name,
-                           journal=str(tmp / f"{rule}-{run}.db"), lag=EstimatorConfig().lag)
+    ids = tuple(range(1, scenario.n_vehicles + 1))
+    config = ServiceConfig(vehicles=ids, max_steps=steps, criterion=rule, scenario=scenario_name,
+                           journal=str(tmp / f"{rule}-{run}.db"), lag=EstimatorConfig().lag, rounds=len(ids) > 1)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     a = open_session(ZenohSettings(listen=(endpoint,)))
-    b = open_session(ZenohSettings(connect=(endpoint,)))
+    rovers = [open_session(ZenohSettings(connect=(endpoint,))) for _ in ids]
     try:
-        sim = SitlVehicle(scenario, SitlConfig(vehicle=1, seed=(seed, run), lockstep=True), session=b)
+        sims = [SitlVehicle(scenario, SitlConfig(vehicle=v, seed=(seed, run), lockstep=True), session=b)
+                for v, b in zip(ids, rovers)]
         with Service(config, session=a) as svc:
-            with sim:
+            with contextlib.ExitStack() as stack:
+                for sim in sims:
+                    stack.enter_context(sim)
                 if not svc.wait(timeout=600):
                     raise SystemExit(f"{rule} run {run}: the mission did not complete")
             source = svc.core.state()["estimate"]["source"]
     finally:
-        b.close()
+        for b in rovers:
+            b.close()
         a.close()
     with Journal(config.journal) as j:
-        return [e.payload["heading"] for e in j.events(("plan",))], source
+        plans = [(e.vehicle, e.payload["heading"]) for e in j.events(("plan",))]
+    return {v: [h for w, h in plans if w == v] for v in ids}, source
 
 
 def main() -> None:
@@ -69,14 +78,17 @@ def main() -> None:
             for run in (int(r) for r in args.runs.split(",")):
                 headings, source = served(args.scenario, rule, args.seed, run, args.steps, Path(tmp))
                 ref = simulate_run(RunSpec(scenario, rule, "graph", run, args.seed, args.steps))
-                compared = [row[COLUMNS.index("heading")] for row in ref.rows]
-                diff = [abs(math.remainder(x - y, 2 * math.pi)) for x, y in zip(headings, compared)]
+                h = PATH_COLUMNS.index("heading")
+                compared = {v: [p[h] for p in ref.paths if p[3] == v] for v in headings}
+                diff = [abs(math.remainder(x - y, 2 * math.pi)) for v in headings
+                        for x, y in zip(headings[v], compared[v], strict=True)]
                 last = ref.rows[-1]
                 gap = math.dist(source, (last[COLUMNS.index("est_x")], last[COLUMNS.index("est_y")]))
                 worst_h, worst_e, pairs = max(worst_h, max(diff)), max(worst_e, gap), pairs + 1
-                print(f"{rule:18s} run {run}: {len(headings)} vs {len(compared)} headings, largest gap "
-                      f"{max(diff):.2e} rad at step {diff.index(max(diff)) + 1}, final estimates {gap:.2e} m apart",
-                      flush=True)
+                worst = diff.index(max(diff))
+                print(f"{rule:18s} run {run}: {len(diff)} headings of {len(headings)} vehicle(s), largest gap "
+                      f"{max(diff):.2e} rad (vehicle {worst // args.steps + 1}, step {worst % args.steps + 1}), "
+                      f"final estimates {gap:.2e} m apart", flush=True)
     print(json.dumps({"max_heading_diff_rad": worst_h, "max_final_estimate_diff_m": worst_e, "pairs": pairs,
                       "steps": args.steps, "scenario": args.scenario}))
 
