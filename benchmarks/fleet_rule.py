@@ -12,7 +12,9 @@ service runs). One JSON line: per strategy and checkpoint (steps/3, 2 steps/3, s
 comparison's), the median error of each (m), the paired median per-run ratio shared / alone
 with its bootstrap 95 % CI, the win rate of the shared rule, the two-sided Wilcoxon
 signed-rank p, Holm-adjusted over the strategies at that checkpoint, and the verdict
-("lower": the fleet rule localises better; CI excludes 1 and p (Holm) < 0.05).
+("lower": the fleet rule localises better; CI excludes 1 and p (Holm) < 0.05); and per
+strategy the closest pair of vehicles at the last step, median over runs, in steps, with
+each rule (``closest_pair_final_steps``).
 """
 
 from __future__ import annotations
@@ -31,6 +33,9 @@ from robustloc.sim.report import ALPHA, checkpoints
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.stats import holm, paired_comparison, verdict
 from robustloc.sim.strategies import parse_strategies
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fleet_spacing import closest_pairs  # noqa: E402
 
 FLEET_3 = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "fleet-3.toml"
 
@@ -75,6 +80,12 @@ def main(argv=None) -> int:
                                "median_ratio_ci": [_r(v, 3) for v in p["median_ratio_ci"]],
                                "win_rate": _r(p["win_rate"], 3), "wilcoxon_p_holm": _r(p_holm, 6),
                                "verdict": verdict(p["median_ratio_ci"], p_holm, ALPHA)}
+    for s in names:
+        out[s]["closest_pair_final_steps"] = {}
+        for shared, label in ((True, "shared"), (False, "alone")):
+            gaps = closest_pairs(p for res in results if res.spec.strategy == s and res.spec.share_targets == shared
+                                 for p in res.paths)
+            out[s]["closest_pair_final_steps"][label] = _r(np.median([g[-1] for g in gaps.values()]) / scn.step, 3)
     print(json.dumps({"scenario": scn.name, "vehicles": scn.n_vehicles, "runs": args.runs, "steps": steps,
                       "seed": args.seed, "jobs": args.jobs, "wall_seconds": round(wall, 1),
                       "shared_vs_alone": out}), flush=True)
