@@ -10,14 +10,18 @@ MAVLink, and the comparison simulates its run ``run`` of the same scenario and s
 ``graphs.policy.next_heading``; what differs is MAVLink's float32 positions in the SITL.
 A fleet's scenario (``--scenario examples/scenarios/fleet-3.toml``): one SITL rover per
 vehicle, each on its own Zenoh session, and the service in ``rounds`` (the comparison's
-lockstep rounds); every vehicle's headings are compared. Prints one line per pair and,
-last, one JSON object ``{"max_heading_diff_rad", "max_final_estimate_diff_m", "pairs"}``.
+lockstep rounds); every vehicle's headings are compared. ``--floor EPS``: also the
+comparison against itself with every start moved EPS m north (float32's size at 1 m is
+6e-8 m), the gaps a rule's own sensitivity makes (``floor_*``). Prints one line per pair
+and, last, one JSON object ``{"max_heading_diff_rad", "max_final_estimate_diff_m",
+"pairs"}``.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import tempfile
@@ -69,9 +73,13 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=120)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--runs", default="0,1,2")
+    ap.add_argument("--floor", type=float, default=0.0, help="m; 0 = no floor")
     args = ap.parse_args()
     scenario = load_scenario(args.scenario)
+    moved = scenario.with_(start=(scenario.start[0] + args.floor, scenario.start[1]), vehicles=tuple(
+        dataclasses.replace(v, start=(v.start[0] + args.floor, v.start[1])) for v in scenario.vehicles))
     worst_h = worst_e = 0.0
+    floor_h = floor_e = 0.0
     pairs = 0
     with tempfile.TemporaryDirectory() as tmp:
         for rule in args.rules.split(","):
@@ -86,11 +94,21 @@ def main() -> None:
                 gap = math.dist(source, (last[COLUMNS.index("est_x")], last[COLUMNS.index("est_y")]))
                 worst_h, worst_e, pairs = max(worst_h, max(diff)), max(worst_e, gap), pairs + 1
                 worst = diff.index(max(diff))
+                floor = ""
+                if args.floor:
+                    alt = simulate_run(RunSpec(moved, rule, "graph", run, args.seed, args.steps))
+                    fh = max(abs(math.remainder(p[h] - q[h], 2 * math.pi)) for p, q in zip(ref.paths, alt.paths))
+                    fe = math.dist(last[COLUMNS.index("est_x"):COLUMNS.index("est_y") + 1],
+                                   alt.rows[-1][COLUMNS.index("est_x"):COLUMNS.index("est_y") + 1])
+                    floor_h, floor_e = max(floor_h, fh), max(floor_e, fe)
+                    floor = f"; starts moved {args.floor:g} m: {fh:.2e} rad, {fe:.2e} m"
                 print(f"{rule:18s} run {run}: {len(diff)} headings of {len(headings)} vehicle(s), largest gap "
                       f"{max(diff):.2e} rad (vehicle {worst // args.steps + 1}, step {worst % args.steps + 1}), "
-                      f"final estimates {gap:.2e} m apart", flush=True)
+                      f"final estimates {gap:.2e} m apart{floor}", flush=True)
+    floors = {"floor_shift_m": args.floor, "floor_max_heading_diff_rad": floor_h,
+              "floor_max_final_estimate_diff_m": floor_e} if args.floor else {}
     print(json.dumps({"max_heading_diff_rad": worst_h, "max_final_estimate_diff_m": worst_e, "pairs": pairs,
-                      "steps": args.steps, "scenario": args.scenario}))
+                      "steps": args.steps, "scenario": args.scenario, **floors}))
 
 
 if __name__ == "__main__":

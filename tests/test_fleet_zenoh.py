@@ -220,3 +220,26 @@ def test_a_vehicle_that_never_arrives_holds_the_round_only_until_it_is_re_planne
         assert f.sent() == [1, 2, 3, 3, 1, 2, 3], f.sent()
     finally:
         f.close()
+
+
+# --- vehicles on one spot --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("rule", ["identification-d", "posterior-d", "adaptive-d", "random"])
+def test_vehicles_starting_on_one_spot_degenerate_nothing(rule):
+    """Three vehicles at one start (the same position and heading): their first bearings give
+    the source no range (no estimate is observable), yet nothing raises, no plan fails, no
+    update is rolled back, every error is finite, and the planning rules reach an observable
+    estimate as the vehicles part."""
+    from robustloc.sim.scenarios import PRESETS, VehicleStart
+
+    scn = PRESETS["paper-2016"].with_(vehicles=(VehicleStart((0.0, 0.0)), VehicleStart((0.0, 0.0))))
+    res = simulate_run(RunSpec(scn, rule, "graph", 1, 0, 40))
+    assert (res.crash, res.planner_errors, res.failures) == ("", 0, 0)
+    err, obs = COLUMNS.index("error"), COLUMNS.index("observable")
+    assert all(math.isfinite(r[err]) for r in res.rows)
+    assert res.rows[0][obs] == 0                                   # one spot: bearings alone give no range
+    if rule != "random":
+        assert any(r[obs] for r in res.rows) and res.rows[-1][err] < 0.5
+    x, y = PATH_COLUMNS.index("robot_x"), PATH_COLUMNS.index("robot_y")
+    last = [(p[x], p[y]) for p in res.paths if p[2] == 40]
+    assert min(math.dist(a, b) for a in last for b in last if a is not b) > 0   # they parted
