@@ -607,7 +607,7 @@ class VehicleControl:
         ``on_complete`` action, so none is left driving toward a target with nobody
         watching; the mission stays running in the journal and a restart resumes it. A round
         held open (``rounds``) is journaled first."""
-        if self._staged:
+        if self.config.rounds and self._staged:
             self.flush(self.clock(), force=True)
         if self.mission in (Mission.RUNNING, Mission.PAUSED):
             self._end_of_mission("service shutting down")

@@ -243,3 +243,20 @@ def test_vehicles_starting_on_one_spot_degenerate_nothing(rule):
     x, y = PATH_COLUMNS.index("robot_x"), PATH_COLUMNS.index("robot_y")
     last = [(p[x], p[y]) for p in res.paths if p[2] == 40]
     assert min(math.dist(a, b) for a in last for b in last if a is not b) > 0   # they parted
+
+
+def test_a_stop_journals_a_held_round(tmp_path):
+    f = Fleet(tmp_path)
+    try:
+        for v in IDS:
+            f.heartbeat(v)
+        for v in IDS:
+            f.arrive(v)
+        f.arrive(2)
+        f.arrive(1)               # held: vehicle 3 has not reported
+        assert f.journal.count("update") == 1
+        f.core.shutdown()
+        bearings = [e.vehicle for e in f.journal.events(("bearing",))]
+        assert f.journal.count("update") == 2 and bearings == [1, 2, 3, 1, 2]
+    finally:
+        f.close()
