@@ -38,12 +38,17 @@ from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 
+#: timeouts a loaded machine does not reach: a re-plan would make the paths incomparable
+PATIENT = dict(arrival_timeout=60.0, bearing_timeout=30.0)
+
+
 def served(scenario_name: str, rule: str, seed: int, run: int, steps: int, tmp: Path) -> tuple[dict, list[float]]:
     """({vehicle: headings the service journaled, in order}, its final source estimate)."""
     scenario = load_scenario(scenario_name)
     ids = tuple(range(1, scenario.n_vehicles + 1))
     config = ServiceConfig(vehicles=ids, max_steps=steps, criterion=rule, scenario=scenario_name,
-                           journal=str(tmp / f"{rule}-{run}.db"), lag=EstimatorConfig().lag, rounds=len(ids) > 1)
+                           journal=str(tmp / f"{rule}-{run}.db"), lag=EstimatorConfig().lag, rounds=len(ids) > 1,
+                           **PATIENT)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     a = open_session(ZenohSettings(listen=(endpoint,)))
     rovers = [open_session(ZenohSettings(connect=(endpoint,))) for _ in ids]
@@ -57,12 +62,16 @@ def served(scenario_name: str, rule: str, seed: int, run: int, steps: int, tmp: 
                 if not svc.wait(timeout=600):
                     raise SystemExit(f"{rule} run {run}: the mission did not complete")
             source = svc.core.state()["estimate"]["source"]
+            replans = svc.core.counters["rejected.mission"]   # a timeout re-planned a vehicle
     finally:
         for b in rovers:
             b.close()
         a.close()
     with Journal(config.journal) as j:
         plans = [(e.vehicle, e.payload["heading"]) for e in j.events(("plan",))]
+    if replans:
+        raise SystemExit(f"{rule} run {run}: {replans} re-plan(s) after an arrival or bearing timeout "
+                         "(a loaded machine): the paths are no longer comparable; run it again")
     return {v: [h for w, h in plans if w == v] for v in ids}, source
 
 

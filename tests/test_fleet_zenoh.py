@@ -45,8 +45,10 @@ def served_fleet(tmp_path: Path, rule: str) -> tuple[list, tuple[float, float]]:
     """Run the mission; (the journaled plans in order: (vehicle, heading, target x, y), the
     service's final source estimate)."""
     fleet = load_scenario(FLEET)
+    # timeouts a loaded machine does not reach: a re-plan would make the paths incomparable
     config = ServiceConfig(vehicles=IDS, max_steps=STEPS, criterion=rule, scenario=str(FLEET), rounds=True,
-                           journal=str(tmp_path / f"{rule}.db"), lag=EstimatorConfig().lag)
+                           journal=str(tmp_path / f"{rule}.db"), lag=EstimatorConfig().lag,
+                           arrival_timeout=60.0, bearing_timeout=30.0)
     pair = open_zenoh_pair()
     extra: list[zenoh.Session] = []
     try:
@@ -66,6 +68,7 @@ def served_fleet(tmp_path: Path, rule: str) -> tuple[list, tuple[float, float]]:
                 for sim in sims:
                     sim.stop()
             source = tuple(svc.core.state()["estimate"]["source"])
+            assert svc.core.counters["rejected.mission"] == 0, svc.core.rejections   # no timeout re-planned
     finally:
         for s in extra:
             s.close()
