@@ -1,7 +1,11 @@
 """What a fleet's spacing costs: closely started robots against spread ones and one robot.
 
-    python benchmarks/fleet_spacing.py --close out/fleet-3-close --spread out/fleet-3 --one out/fleet-1
-                                       [--scenario examples/scenarios/fleet-3-close.toml]
+    python benchmarks/fleet_spacing.py [--close out/fleet-3-close --spread out/fleet-3 --one out/fleet-1]
+                                       [--runs 30] [--jobs 2]
+
+Without a directory, runs that comparison itself first (``sim.compare.compare``, ``--runs``,
+``--jobs``, the five strategies below, seed 0, into a temporary directory): fleet-3-close,
+fleet-3 and paper-2016.
 
 Reads three ``robustloc compare`` output directories of the same strategies, runs and seed
 (a fleet's run i: vehicle 1 meets the one-robot run i's noise, ``sim.compare_run.vehicle_seed``):
@@ -24,11 +28,13 @@ import csv
 import itertools
 import json
 import math
+import tempfile
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
+from robustloc.sim.compare import compare
 from robustloc.sim.report import ALPHA, checkpoints
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.stats import holm, paired_comparison, verdict
@@ -73,15 +79,32 @@ def degenerate(out: Path) -> dict[str, dict[str, int]]:
             for s, v in summary["strategies"].items()}
 
 
+SCENARIOS = Path(__file__).resolve().parents[1] / "examples" / "scenarios"
+STRATEGIES = "identification-d,posterior-d,adaptive-d,straight,random"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--close", required=True, type=Path)
-    ap.add_argument("--spread", required=True, type=Path)
-    ap.add_argument("--one", required=True, type=Path)
-    ap.add_argument("--scenario", default=str(Path(__file__).resolve().parents[1] / "examples" / "scenarios"
-                                              / "fleet-3-close.toml"), help="the close fleet's (its step)")
+    ap.add_argument("--close", type=Path, help="compare output of the close fleet")
+    ap.add_argument("--spread", type=Path, help="compare output of the spread fleet")
+    ap.add_argument("--one", type=Path, help="compare output of one robot")
+    ap.add_argument("--scenario", default=str(SCENARIOS / "fleet-3-close.toml"), help="the close fleet's (its step)")
+    ap.add_argument("--runs", type=int, default=30, help="of a comparison run here")
+    ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0, help="of the bootstrap")
     args = ap.parse_args(argv)
+    if args.runs < 2 or args.jobs < 1:
+        ap.error("--runs must be at least 2 and --jobs at least 1")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, scenario in (("close", args.scenario), ("spread", str(SCENARIOS / "fleet-3.toml")),
+                               ("one", "paper-2016")):
+            if getattr(args, name) is None:
+                setattr(args, name, compare(scenario, runs=args.runs, strategies=STRATEGIES, jobs=args.jobs,
+                                            out=Path(tmp) / name, figures=False).out)
+        return report(args)
+
+
+def report(args) -> int:
     close, spread, one = (errors(d) for d in (args.close, args.spread, args.one))
     names = sorted({k[0] for k in close}, key=[k[0] for k in close].index)
     runs = sorted({k[1] for k in close})
