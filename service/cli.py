@@ -7,7 +7,9 @@ import dataclasses
 import json
 import logging
 import signal
+import sys
 import threading
+import tomllib
 import time
 from typing import Any
 
@@ -21,7 +23,7 @@ from robustloc.bridges.zenoh_session import (
 )
 from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service import sdnotify
-from robustloc.service.config import load_config
+from robustloc.service.config import RUNTIME_KEYS, ServiceConfig, load_config
 from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
 from robustloc.service.export import replay_journal, sigma_max
@@ -134,9 +136,9 @@ def run_serve(args: argparse.Namespace) -> int:
         with svc:
             # the vehicles' camera frames, for the view only (the service's estimator never reads them)
             subs = [] if view is None else subscribe_view(view, svc.session, config.prefix, service=False, truth=False)
-            print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
-                  f"criterion {config.criterion}, journal {config.journal}; "
-                  f"zenoh {svc.zenoh_where}" + ("" if view is None else f"; foxglove {view.where}"), flush=True)
+            for line in override_warnings(svc.core.overridden, over, _file_keys(args.config), config.journal):
+                print(line, file=sys.stderr, flush=True)
+            print(start_line(svc.core.config, svc.zenoh_where, None if view is None else view.where), flush=True)
             sdnotify.notify(f"READY=1\nSTATUS=serving vehicles {list(config.vehicles)}")
             watchdog = sdnotify.watchdog_interval()
             next_report = time.monotonic() + WAIT_REPORT
@@ -171,6 +173,41 @@ def run_serve(args: argparse.Namespace) -> int:
         _restore_signals(old)
     print("robustloc serve: stopped cleanly", flush=True)
     return 0
+
+
+def start_line(config: ServiceConfig, zenoh_where: str, foxglove: str | None = None) -> str:
+    """The line ``serve`` prints once it runs: the effective values (a resumed journal's)."""
+    return (f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
+            f"criterion {config.criterion}, estimator {config.estimator}, lag {config.lag}, "
+            f"scenario {config.scenario}, journal {config.journal}; zenoh {zenoh_where}"
+            + ("" if foxglove is None else f"; foxglove {foxglove}"))
+
+
+def _file_keys(path: str | None) -> set[str]:
+    """The [service] keys a --config file sets (it was read and checked already)."""
+    if path is None:
+        return set()
+    with open(path, "rb") as fh:
+        return set(tomllib.load(fh).get("service", {}))
+
+
+def override_warnings(overridden: dict[str, tuple[str, str]], flags: dict[str, Any], file_keys: set[str],
+                      journal: str) -> list[str]:
+    """One warning line for each setting asked for by a flag or the --config file that the
+    resumed journal's recorded one overrides (``Recovery.overridden``)."""
+    lines = []
+    for key, (asked, recorded) in overridden.items():
+        if key in flags:
+            what = "--no-guard" if key == "guard" else f"--{key.replace('_', '-')} {asked}"
+        elif key in file_keys:
+            what = f"{key} = {asked} of --config"
+        else:
+            continue
+        how = ("robustloc client config set changes it live" if key in RUNTIME_KEYS
+               else "to use it, start a new --journal")
+        lines.append(f"robustloc serve: warning: the journal {journal} overrides {what}: the mission resumes with "
+                     f"its recorded {key} {recorded} ({how})")
+    return lines
 
 
 def _stop_on_signals() -> tuple[threading.Event, dict]:

@@ -64,8 +64,11 @@ MAX_COUNT = 2**31 - 1
 RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget",
                 "plan_candidates")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file", "multicast_scouting")
-# what the graph is built with: journaled at start, so a replay rebuilds the same graph
+# what the graph is built with: journaled at start (with the scenario's resolved mission
+# model, ServiceConfig.estimator_dict), so a replay and a restart rebuild the same graph
 ESTIMATOR_KEYS = ("estimator", "lag", "scenario")
+#: ServiceConfig fields that are not settings (no TOML key, no flag, not in to_dict)
+NOT_SETTINGS = ("warnings", "mission_model")
 
 
 @dataclass(frozen=True)
@@ -107,19 +110,32 @@ class ServiceConfig:
     zenoh_config: str = ""                  # zenoh JSON5 file replacing the defaults
     zenoh_multicast_scouting: bool = False  # UDP multicast discovery of peers (off: explicit endpoints only)
     warnings: tuple[str, ...] = field(default=(), compare=False)
+    #: the mission model ``scenario`` resolved to, once read (a file's contents at that
+    #: time, or a journal's record of them); None: read ``scenario`` when asked
+    mission_model: MissionModel | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         _validate(self)
 
     # -- derived -------------------------------------------------------------------------
     def mission(self) -> MissionModel:
-        """The mission model named by ``scenario``: a preset or a scenario TOML file, whose
-        truth keys (source, start, ...) are never read."""
-        return load_mission(self.scenario)
+        """The mission model named by ``scenario``: :attr:`mission_model` once resolved, else
+        a preset or a scenario TOML file read now (its truth keys, source, start, ..., are
+        never read)."""
+        return self.mission_model if self.mission_model is not None else load_mission(self.scenario)
+
+    def with_mission(self, model: MissionModel) -> "ServiceConfig":
+        """A copy whose ``scenario`` is resolved to ``model`` (no file is read again)."""
+        return replace(self, mission_model=model)
+
+    def resolved(self) -> "ServiceConfig":
+        """A copy with ``scenario`` read now and kept (:meth:`with_mission`)."""
+        return self if self.mission_model is not None else self.with_mission(load_mission(self.scenario))
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d.pop("warnings")
+        for name in NOT_SETTINGS:
+            d.pop(name)
         for k, v in d.items():
             if isinstance(v, tuple):
                 d[k] = list(v)
@@ -129,18 +145,27 @@ class ServiceConfig:
         return {k: getattr(self, k) for k in RUNTIME_KEYS}
 
     def estimator_dict(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in ESTIMATOR_KEYS}
+        """What the graph is built with, as the journal records it: ESTIMATOR_KEYS and the
+        scenario's mission model (``mission``: every MissionModel field)."""
+        return {**{k: getattr(self, k) for k in ESTIMATOR_KEYS}, "mission": asdict(self.mission())}
 
     def with_changes(self, changes: dict[str, Any], *, runtime_only: bool = False) -> "ServiceConfig":
         """A validated copy with ``changes`` applied (ConfigError, self unchanged, if invalid)."""
         if not isinstance(changes, dict) or not changes:
             raise ConfigError("config change must be a non-empty JSON object")
-        allowed = RUNTIME_KEYS if runtime_only else tuple(f.name for f in fields(self) if f.name != "warnings")
+        allowed = RUNTIME_KEYS if runtime_only else setting_names()
         bad = sorted(set(changes) - set(allowed))
         if bad:
             raise ConfigError(f"cannot change {', '.join(bad)} at run time (allowed: {', '.join(allowed)})")
         coerced = {k: _coerce(k, v) for k, v in changes.items()}
+        if coerced.get("scenario", self.scenario) != self.scenario:
+            coerced["mission_model"] = None   # another scenario: read when asked
         return replace(self, **coerced)
+
+
+def setting_names() -> tuple[str, ...]:
+    """The settings of ServiceConfig (its fields but NOT_SETTINGS), in declaration order."""
+    return tuple(f.name for f in fields(ServiceConfig) if f.name not in NOT_SETTINGS)
 
 
 
@@ -159,7 +184,7 @@ def max_candidates(criterion: str, refine: bool = True) -> int:
 
 def _coerce(name: str, value: Any) -> Any:
     """Check one value's type against the dataclass field; tuples from lists."""
-    default = getattr(ServiceConfig, name, None) if name != "warnings" else ()
+    default = getattr(ServiceConfig, name, None) if name not in NOT_SETTINGS else ()
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise ConfigError(f"{name} must be true or false, got {value!r}")
@@ -184,9 +209,10 @@ def _coerce(name: str, value: Any) -> Any:
 
 
 def _validate(c: ServiceConfig) -> None:
-    for f in fields(c):
-        if f.name != "warnings":
-            _coerce(f.name, getattr(c, f.name))
+    for name in setting_names():
+        _coerce(name, getattr(c, name))
+    if c.mission_model is not None and not isinstance(c.mission_model, MissionModel):
+        raise ConfigError(f"mission_model must be a MissionModel, got {c.mission_model!r}")
     if not c.prefix or any(ch in c.prefix for ch in "*$?# ") or c.prefix.startswith("/") or c.prefix.endswith("/"):
         raise ConfigError(f"prefix {c.prefix!r} must be a plain Zenoh key (no wildcards, no leading/trailing '/')")
     if not c.vehicles or len(set(c.vehicles)) != len(c.vehicles):
@@ -275,7 +301,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
             raise ConfigError(f"config file {p} is not valid TOML: {exc}") from exc
         except OSError as exc:
             raise ConfigError(f"cannot read config file {p}: {exc}") from exc
-        known = {f.name for f in fields(ServiceConfig)} - {"warnings"}
+        known = set(setting_names())
         for section, body in raw.items():
             if section == "service" and isinstance(body, dict):
                 for k, v in body.items():

@@ -9,10 +9,9 @@ from __future__ import annotations
 import inspect
 import json
 import re
-from dataclasses import fields
 from typing import Any
 
-from robustloc.service.config import ZENOH_KEYS, ServiceConfig, zenoh_field
+from robustloc.service.config import ZENOH_KEYS, ServiceConfig, setting_names, zenoh_field
 
 HEADER = """\
 # robustloc serve --config service.toml
@@ -49,16 +48,14 @@ def to_toml(config: ServiceConfig) -> str:
     """``config`` as a commented service.toml (every key, in the dataclass's order)."""
     notes = field_comments()
     service, zenoh = ["[service]"], ["[zenoh]"]
-    for f in fields(config):
-        if f.name == "warnings":
-            continue
-        value = getattr(config, f.name)
-        if f.name.startswith("zenoh_"):
-            name = next(k for k in ZENOH_KEYS if zenoh_field(k) == f.name)
-            note = notes.get(f.name) or ZENOH_NOTES.get(name, "")
+    for key in setting_names():
+        value = getattr(config, key)
+        if key.startswith("zenoh_"):
+            name = next(k for k in ZENOH_KEYS if zenoh_field(k) == key)
+            note = notes.get(key) or ZENOH_NOTES.get(name, "")
             zenoh += [f"# {note}"] if note else []
             zenoh.append(f"{name} = {_value(value)}")
         else:
-            service += [f"# {notes[f.name]}"] if f.name in notes else []
-            service.append(f"{f.name} = {_value(value)}")
+            service += [f"# {notes[key]}"] if key in notes else []
+            service.append(f"{key} = {_value(value)}")
     return HEADER + "\n" + "\n".join(service) + "\n\n" + "\n".join(zenoh) + "\n"

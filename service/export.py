@@ -31,12 +31,13 @@ COLUMNS = ("update", "wall_time", "bearings", "observable", "source_x", "source_
 def replay_journal(journal: str | Path, config: str | Path | None = None, *, allow_unknown: bool = False,
                    ) -> tuple[list[JournalEvent], list[tuple[float | None, EstimateSnapshot]]]:
     """A journal's events and its replayed ``(wall, snapshot)`` pairs, with the graph the
-    live run built (its journaled estimator, lag and scenario; ``config`` for the rest;
+    live run built (its journaled estimator, lag and the scenario's contents as they were,
+    wherever this runs and whatever the file says now; ``config`` for the rest;
     ``allow_unknown``: unknown keys in it are warnings, as load_config)."""
     cfg = load_config(config, {"journal": str(journal)}, allow_unknown=allow_unknown)
     with open_existing(journal) as j:
         events = list(j.events())
-    _est, timed = replay_timed(events, journaled_estimator_config(events, cfg))
+    _est, timed = replay_timed(events, journaled_estimator_config(events, cfg, where=f"journal {journal}"))
     return events, timed
 
 

@@ -7,21 +7,32 @@ rebuilds exactly the live state. :class:`Recovery` (a part of
 the estimator, each vehicle's poses and steps, the runtime config, the mission state, each
 vehicle's last unfinished target, and the plans of the last update when they were not yet
 written.
+
+A resumed journal's recorded configuration wins over the one the service was started
+with: the estimator settings of its first start (estimator, lag, the scenario's mission
+model as it was then), so the graph is the one a replay builds, and the runtime settings
+as last changed (an operator's live change survives a restart); :attr:`Recovery.overridden`
+names each setting it decided otherwise (docs/configuration.md).
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import asdict
 from typing import Any
 
 from robustloc.bridges.messages import Plan
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
-from robustloc.service.config import RUNTIME_KEYS, ServiceConfig
+from robustloc.graphs.mission import MissionModel
+from robustloc.service.config import ESTIMATOR_KEYS, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.journal import JournalEvent
 from robustloc.service.vehicles import Control, Mission, Phase, VehicleState, bearing_key
 
 log = logging.getLogger(__name__)
+
+#: runtime settings that shape only what a live view is shown: a restart's own, not the journal's
+VIEW_KEYS = ("plan_candidates",)
 
 
 def journaled_plan(plan: Plan) -> dict[str, Any]:
@@ -57,19 +68,53 @@ def apply_event(est, ev: JournalEvent | tuple[str, dict]):
     return None
 
 
-def journaled_estimator_config(events, config: ServiceConfig) -> ServiceConfig:
-    """``config`` with the estimator settings (estimator, lag, scenario) the
-    journal's first run was started with, when it recorded them: the graph a replay
-    builds is then the live one whatever the defaults are now."""
+def journaled_estimator_config(events, config: ServiceConfig, where: str = "the journal") -> ServiceConfig:
+    """``config`` with what the journal's first start built the graph with (estimator, lag,
+    scenario and the scenario's mission model as it was read then), when it recorded them:
+    replay, export and a restart then rebuild the live graph whatever the defaults, the
+    flags, the working directory or the scenario file say now. A journal that recorded the
+    scenario only by its name or path (an older version) reads it now, with a warning, or
+    raises ConfigError saying so when it is not found. ``where``: the journal, for messages."""
     for ev in events:
         kind, p = (ev.kind, ev.payload) if isinstance(ev, JournalEvent) else ev
         if kind == "config" and isinstance(p.get("estimator"), dict):
+            recorded = dict(p["estimator"])
+            mission = recorded.pop("mission", None)
             try:
-                return config.with_changes(p["estimator"])
+                out = config.with_changes(recorded)
             except ConfigError as exc:
                 log.warning("journaled estimator settings ignored: %s", exc)
-            break
+                break
+            if isinstance(mission, dict):
+                return out.with_mission(MissionModel.from_mapping(mission, out.scenario,
+                                                                  where=f"{where}: its recorded mission"))
+            try:
+                out = out.resolved()
+            except ConfigError as exc:
+                raise ConfigError(f"{where} records its scenario only as {out.scenario!r} (an older version's "
+                                  f"journal) and {exc}: run it from the folder the mission ran in") from exc
+            log.warning("%s records its scenario only as %r (an older version's journal): read as it is now",
+                        where, out.scenario)
+            return out
     return config
+
+
+def overridden_settings(asked: ServiceConfig, effective: ServiceConfig) -> dict[str, tuple[str, str]]:
+    """The settings a resumed journal decided otherwise than ``asked``: key -> (asked,
+    recorded), as text. Estimator and runtime keys (not VIEW_KEYS); ``scenario`` also when
+    its name is the same but its mission model differs (the file was edited since), with
+    the fields that differ."""
+    out = {}
+    for key in ESTIMATOR_KEYS + RUNTIME_KEYS:
+        a, e = getattr(asked, key), getattr(effective, key)
+        if a != e and key not in VIEW_KEYS:
+            out[key] = (str(a), str(e))
+    now, then = asdict(asked.mission()), asdict(effective.mission())
+    differ = [f for f in now if f != "name" and now[f] != then[f]]
+    if differ and "scenario" not in out:
+        out["scenario"] = (f"{asked.scenario} as it reads now (" + ", ".join(f"{f} {now[f]}" for f in differ) + ")",
+                           f"{effective.scenario} as recorded (" + ", ".join(f"{f} {then[f]}" for f in differ) + ")")
+    return out
 
 
 def replay_events(events, config: ServiceConfig):
@@ -103,10 +148,14 @@ class Recovery:
         """Rebuild from an existing journal: estimator, per-vehicle poses and steps, the
         runtime config, the mission state and each vehicle's last unfinished target."""
         events = list(self.journal.events())
+        asked = self.config.with_mission(self.mission_model)
+        self.overridden: dict[str, tuple[str, str]] = {}
         if not events:
+            self._build_from(asked)
             self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "start",
                                            "estimator": self.config.estimator_dict()})
             return
+        self._build_from(journaled_estimator_config(events, asked, where=f"journal {self.journal.path}"))
         plan_from: dict[str, list[float]] = {}   # planning inputs of the last update ...
         planned: set[int] = set()                # ... and the vehicles planned after it
         completing: list[VehicleState] = []      # vehicles whose step the next update completes
@@ -117,7 +166,7 @@ class Recovery:
                 if "config" not in p:   # a change refused when it was asked for: never applied
                     continue
                 try:   # keys of another version (not runtime settings now) are left out
-                    known = {k: v for k, v in p["config"].items() if k in RUNTIME_KEYS}
+                    known = {k: v for k, v in p["config"].items() if k in RUNTIME_KEYS and k not in VIEW_KEYS}
                     self.config = self.config.with_changes(known, runtime_only=True)
                 except ConfigError as exc:   # refused now (tighter bounds): counted, the rest goes on
                     self.counters["restore.config_refused"] += 1
@@ -170,10 +219,22 @@ class Recovery:
                 vs.phase = Phase.DONE
         if plan_from and not planned:
             self._replan(plan_from, completed)
+        self.overridden = overridden_settings(asked, self.config)
+        for key, (was, now) in self.overridden.items():
+            log.info("restore: the journal's %s %s overrides %s", key, now, was)
         self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "restart",
                                        "estimator": self.config.estimator_dict()})
         log.info("restored from journal %s: %d events, %d bearings, mission %s", self.journal.path,
                  len(events), len(self.est.bearings), self.mission)
+
+    def _build_from(self, config: ServiceConfig) -> None:
+        """Take ``config`` (resolved) as the service's, and rebuild the estimator when it
+        asks for another graph than the one built from the start's config."""
+        before = self.config
+        self.config, self.mission_model = config, config.mission()
+        want = estimator_config(config)
+        if config.estimator != before.estimator or want != self.est.config:
+            self.est = make_estimator(config.estimator, want, self.history)
 
     def _replan(self, plan_from: dict[str, list[float]], completed: list["VehicleState"]) -> None:
         """The journal ends with an update whose plans were not yet written (they are

@@ -12,7 +12,6 @@ import socket
 import subprocess
 import sys
 import zipfile
-from dataclasses import fields
 from pathlib import Path
 
 import pytest
@@ -20,7 +19,7 @@ from conftest import free_port
 
 import robustloc
 from robustloc.cli import main
-from robustloc.service.config import ServiceConfig, load_config
+from robustloc.service.config import ServiceConfig, load_config, setting_names
 from robustloc.service.daemon import zenoh_settings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,10 +34,9 @@ def test_sample_config_is_print_config_of_the_defaults_and_loads_back(capsys, tm
     assert printed == SAMPLE.read_text(), "service/examples/service.toml is stale: robustloc serve --print-config"
     loaded = load_config(SAMPLE)
     assert loaded == ServiceConfig() and loaded.warnings == ()
-    for f in fields(ServiceConfig):
-        if f.name != "warnings":
-            key = {"zenoh_config": "config_file"}.get(f.name, f.name.removeprefix("zenoh_"))
-            assert f"\n{key} = " in printed, key
+    for name in setting_names():
+        key = {"zenoh_config": "config_file"}.get(name, name.removeprefix("zenoh_"))
+        assert f"\n{key} = " in printed, key
     # the effective config, flags over file, round-trips too
     conf = tmp_path / "mine.toml"
     conf.write_text('[service]\ncriterion = "lookahead-d"\n[zenoh]\nconfig_file = "z.json5"\n')

@@ -1,0 +1,177 @@
+"""A journal replays the same wherever it is read, and a restart on it says what it
+overrides.
+
+The journal records the scenario's resolved mission model with the estimator settings,
+so ``replay``, ``export`` and a restarted service rebuild the live graph from any working
+directory and whatever the scenario file says now; an older journal that recorded only
+the scenario's path still opens where the path resolves, and says why where it does not.
+A restart keeps the journal's configuration and names each asked-for setting it
+overrides. Real demo runs, real SQLite files, real ``robustloc`` processes.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import free_port
+
+from robustloc.scenario_files import load_mission
+from robustloc.service.config import ServiceConfig
+from robustloc.service.core import ServiceCore
+from robustloc.service.journal import Journal
+from robustloc.service.recovery import journaled_estimator_config, replay_events
+from test_fuzz_service import FakeOutputs
+from test_journal import OneRover
+
+SCENARIO = "bearing_bound_deg = 5\n"
+EDITED = "bearing_bound_deg = 5\nstep_rel_bound = 0.5\nheading_bound_deg = 10\n"
+TIMEOUT = 600   # s for one command on a loaded machine
+
+
+def robustloc(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "robustloc", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=TIMEOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory) -> Path:
+    """A demo's folder: ``s.toml`` (bearings +-5 deg) and ``out/journal.db`` of 25 steps."""
+    run = tmp_path_factory.mktemp("demo")
+    (run / "s.toml").write_text(SCENARIO)
+    done = robustloc("demo", "--scenario", "s.toml", "--out", "out", "--quiet", "--steps", "25", cwd=run)
+    assert done.returncode == 0, done.stderr
+    return run
+
+
+def test_replay_and_export_do_not_depend_on_where_the_scenario_file_is_or_what_it_says(demo_run, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "s.toml").write_text(SCENARIO)
+    (run / "out").mkdir()
+    for f in (demo_run / "out").glob("journal.db*"):
+        (run / "out" / f.name).write_bytes(f.read_bytes())
+    journal = run / "out" / "journal.db"
+    first = robustloc("replay", "out/journal.db", "--every", "1", cwd=run)
+    assert first.returncode == 0 and first.stderr == "", first.stderr
+    assert len(first.stdout.splitlines()) > 20
+    csv_first = robustloc("export", "out/journal.db", "--format", "csv", "--out", str(tmp_path / "a.csv"), cwd=run)
+    assert csv_first.returncode == 0, csv_first.stderr
+
+    (run / "s.toml").write_text(EDITED)   # another noise model: would build another graph
+    edited = robustloc("replay", "out/journal.db", "--every", "1", cwd=run)
+    (run / "s.toml").rename(tmp_path / "moved.toml")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    moved = robustloc("replay", str(journal), "--every", "1", cwd=elsewhere)
+    csv_moved = robustloc("export", str(journal), "--format", "csv", "--out", "b.csv", cwd=elsewhere)
+    for done in (edited, moved, csv_moved):
+        assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert edited.stdout == first.stdout and moved.stdout == first.stdout
+    assert (elsewhere / "b.csv").read_text() == (tmp_path / "a.csv").read_text()
+
+    # the edit does matter: the graph built from the file as it reads now ends elsewhere
+    with Journal(journal) as j:
+        events = list(j.events())
+    recorded = journaled_estimator_config(events, ServiceConfig(journal=str(journal)))
+    assert recorded.mission().bearing_bound_deg == 5 and recorded.mission().step_rel_bound == 0.01
+    _est, same = replay_events(events, recorded)
+    _est, other = replay_events(events, recorded.with_mission(load_mission(tmp_path / "moved.toml")))
+    assert same[-1].source.tolist() != other[-1].source.tolist()
+
+
+def test_an_older_journal_without_the_scenarios_contents_opens_where_its_path_resolves(demo_run, tmp_path):
+    """A journal of an older version recorded the scenario by its path only: replayed where
+    the path resolves it is read as the file is now (with a warning); elsewhere one line
+    says why, exit 1."""
+    run = tmp_path / "run"
+    (run / "out").mkdir(parents=True)
+    (run / "s.toml").write_text(SCENARIO)
+    for f in (demo_run / "out").glob("journal.db*"):
+        (run / "out" / f.name).write_bytes(f.read_bytes())
+    new = robustloc("replay", "out/journal.db", cwd=run)
+    with sqlite3.connect(run / "out" / "journal.db") as db:   # what an older version wrote
+        n = db.execute("UPDATE events SET payload = json_remove(payload, '$.estimator.mission') "
+                       "WHERE kind = 'config'").rowcount
+    assert n >= 1
+    here = robustloc("replay", "out/journal.db", cwd=run)
+    assert here.returncode == 0 and here.stdout == new.stdout
+    assert "older version" in here.stderr
+    away = robustloc("replay", str(run / "out" / "journal.db"), cwd=tmp_path)
+    err = away.stderr.strip().splitlines()
+    assert away.returncode == 1 and len(err) == 1, away.stderr
+    assert "older version" in err[0] and "s.toml" in err[0] and "Traceback" not in away.stderr
+
+
+def _recorded_journal(tmp_path: Path) -> tuple[Path, Path, list[float]]:
+    """A journal of 12 steps with s.toml (+-5 deg), lag 10, its criterion changed live to
+    lookahead-d; the scenario file, and the live core's last source estimate."""
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(SCENARIO)
+    (tmp_path / "j").mkdir()
+    rig = OneRover(tmp_path / "j" / "j.db", lag=10, scenario=str(scenario))
+    try:
+        for i in range(12):
+            if i == 6:
+                rig.core.change_config({"criterion": "lookahead-d"})
+            rig.step()
+        live = rig.core.snapshot.source.tolist()
+    finally:
+        rig.journal.close()
+    return tmp_path / "j" / "j.db", scenario, live
+
+
+def test_a_restart_keeps_the_journals_configuration_and_names_what_it_overrides(tmp_path):
+    path, scenario, live = _recorded_journal(tmp_path)
+    scenario.write_text(EDITED)
+    asked = ServiceConfig(vehicles=(1,), journal=str(path), max_steps=0, candidates=36, refine=False,
+                          criterion="posterior-d", lag=20, estimator="implicit", scenario=str(scenario))
+    with Journal(path) as journal:
+        core = ServiceCore(asked, journal, FakeOutputs(), clock=lambda: 300.0)
+        assert (core.config.criterion, core.config.lag, core.config.estimator) == ("lookahead-d", 10, "graph")
+        assert core.mission_model.step_rel_bound == 0.01 and core.mission_model.bearing_bound_deg == 5
+        assert core.est.config.lag == 10 and type(core.est).__name__ == "GraphEstimator"
+        assert core.snapshot.source.tolist() == live            # the live graph, rebuilt
+        assert set(core.overridden) == {"criterion", "lag", "estimator", "scenario"}
+        assert core.overridden["criterion"] == ("posterior-d", "lookahead-d")
+        assert "step_rel_bound 0.5" in core.overridden["scenario"][0]
+        assert "step_rel_bound 0.01" in core.overridden["scenario"][1]
+        restart = [e.payload for e in journal.events(("config",))][-1]
+    assert restart["reason"] == "restart" and restart["config"]["criterion"] == "lookahead-d"
+    assert restart["estimator"]["lag"] == 10 and restart["estimator"]["mission"]["step_rel_bound"] == 0.01
+    # a restart asking for what the journal holds overrides nothing
+    same = ServiceConfig(vehicles=(1,), journal=str(path), max_steps=0, candidates=36, refine=False,
+                         criterion="lookahead-d", lag=10, scenario=str(scenario)).with_mission(core.mission_model)
+    with Journal(path) as journal:
+        assert ServiceCore(same, journal, FakeOutputs(), clock=lambda: 400.0).overridden == {}
+
+
+def test_serve_on_a_journal_warns_for_each_flag_it_overrides_and_starts_with_the_effective_values(tmp_path):
+    path, scenario, _live = _recorded_journal(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--vehicle", "1", "--journal", str(path),
+                             "--criterion", "posterior-d", "--lag", "20", "--scenario", str(scenario),
+                             "--candidates", "36", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        line = proc.stdout.readline()   # the start line, once the service runs
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "criterion lookahead-d" in line and "lag 10" in line and "estimator graph" in line, line
+    warnings = [w for w in err.splitlines() if w.startswith("robustloc serve: warning:")]
+    assert len(warnings) == 2, err
+    criterion, = (w for w in warnings if "--criterion posterior-d" in w)
+    lag, = (w for w in warnings if "--lag 20" in w)
+    assert "recorded criterion lookahead-d" in criterion and "config set" in criterion
+    assert "recorded lag 10" in lag and "new --journal" in lag
+    assert "stopped cleanly" in out
