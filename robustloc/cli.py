@@ -2,7 +2,8 @@
 
 Each subcommand lives beside the code it drives and exposes ``register(subparsers)``,
 which adds its parser and sets ``func=run`` where ``run(args) -> int``. Known errors
-(:class:`robustloc.errors.RobustlocError`) become one line on stderr and exit code 1.
+(:class:`robustloc.errors.RobustlocError`) become one line on stderr and exit code 1, and
+so do command lines a parser refuses (:class:`OneLineParser`; ``--help`` is argparse's).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import logging
 import sys
 
 from robustloc import __version__
-from robustloc.errors import ConfigError, RobustlocError
+from robustloc.errors import ConfigError, RobustlocError, UsageError
 
 #: subcommand modules, in the order they are listed by --help: (module, its commands, the
 #: extra that installs what it imports beyond the daemon's dependencies)
@@ -31,6 +32,14 @@ COMMAND_MODULES = (
 OPTIONAL_MODULES = {"cv2": "vision", "matplotlib": "demo", "tqdm": "demo"}
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose refusals raise :class:`UsageError` (one line, exit 1, by
+    :func:`main`) instead of printing the usage and exiting 2; its subparsers are too."""
+
+    def error(self, message: str):   # argparse: must not return
+        raise UsageError(message, self.prog)
+
+
 def _not_installed(sub, commands: tuple[str, ...], extra: str, missing: str) -> None:
     """Register ``commands`` as ones that only say what to install."""
     why = f"needs {missing}: pip install 'robustloc[{extra}]'"
@@ -46,7 +55,7 @@ def _not_installed(sub, commands: tuple[str, ...], extra: str, missing: str) -> 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="robustloc", description="robustloc: active bearing-only source "
+    parser = OneLineParser(prog="robustloc", description="robustloc: active bearing-only source "
                                      "localisation (GTSAM graph, optimal-design planner, MAVLink over Zenoh)")
     parser.add_argument("--version", action="version", version=f"robustloc {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
@@ -66,7 +75,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args, extra = parser.parse_known_args(argv)
+        if extra:   # named after the command they were given to, not the dispatcher
+            command = getattr(args, "command", None)
+            raise UsageError(f"unrecognized arguments: {' '.join(extra)}",
+                             f"robustloc {command}" if command else "robustloc")
+    except UsageError as exc:
+        print(f"{exc.prog}: error: {exc} (see {exc.prog} --help)", file=sys.stderr)
+        return 1
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2

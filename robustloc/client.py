@@ -2,7 +2,7 @@
 
     robustloc client --zenoh-connect tcp/127.0.0.1:7447 status
     robustloc client ... estimate              # the latest estimate, JSON
-    robustloc client ... watch [--count N]     # estimates and plans as they come, one JSON line each
+    robustloc client ... watch [--count N] [--wait S]   # estimates and plans as they come, one JSON line each
     robustloc client ... config get | config set criterion=lookahead-d candidates=90
     robustloc client ... mission start | pause | resume [--vehicle N] | stop | status
 
@@ -35,6 +35,7 @@ from robustloc.errors import ConfigError, RobustlocError, TransportError
 
 MISSION_COMMANDS = ("start", "pause", "resume", "stop", "status")
 RETRY = 0.05   # s between gets while the session is still meeting the service
+WATCH_POLL = 0.1   # s between checks of a watch's silence
 
 
 def register(sub: Any) -> None:
@@ -48,6 +49,9 @@ def register(sub: Any) -> None:
     what.add_parser("estimate", help="the latest estimate, JSON")
     w = what.add_parser("watch", help="estimates and plans as they come (the latest first), one JSON line each")
     w.add_argument("--count", type=int, default=0, help="stop after this many samples (default: until Ctrl-C)")
+    w.add_argument("--wait", type=float, default=None, metavar="S",
+                   help="give up (exit 1) when nothing has come in S s (default: keep waiting, and say so on "
+                        "stderr after --timeout s)")
     c = what.add_parser("config", help="read or change the runtime config")
     c.add_argument("action", choices=("get", "set"))
     c.add_argument("changes", nargs="*", metavar="KEY=VALUE", help="for set: values in JSON (strings may be bare)")
@@ -130,14 +134,22 @@ def run(args: argparse.Namespace) -> int:
                             f"mission {args.mission_command}")
             _print(reply["mission"])
         elif cmd == "watch":
-            return watch(session, prefix, args.count)
+            if args.count < 0:
+                raise ConfigError(f"--count must be a non-negative integer, got {args.count}")
+            if args.wait is not None and not args.wait > 0:
+                raise ConfigError(f"--wait must be a positive number of seconds, got {args.wait:g}")
+            return watch(session, prefix, args.count, quiet_after=args.timeout, give_up=args.wait, where=where)
     return 0
 
 
-def watch(session: zenoh.Session, prefix: str, count: int = 0) -> int:
+def watch(session: zenoh.Session, prefix: str, count: int = 0, *, quiet_after: float | None = None,
+          give_up: float | None = None, where: str = "") -> int:
     """Print estimates and plans as ``{"key", "payload"}`` JSON lines, the cached latest
-    first (AdvancedSubscribers with history); stop after ``count`` (0: until Ctrl-C)."""
+    first (AdvancedSubscribers with history); stop after ``count`` (0: until Ctrl-C).
+    While nothing has come: after ``quiet_after`` s one line on stderr says it is still
+    waiting; after ``give_up`` s TransportError (None: never)."""
     lock, done, seen = threading.Lock(), threading.Event(), [0]
+    watched = (keys.estimate(prefix), keys.plan(prefix))
 
     def on_sample(sample: zenoh.Sample) -> None:
         with lock:
@@ -154,10 +166,21 @@ def watch(session: zenoh.Session, prefix: str, count: int = 0) -> int:
 
     subs = [zenoh.ext.declare_advanced_subscriber(
         session, key, on_sample, history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
-        for key in (keys.estimate(prefix), keys.plan(prefix))]
+        for key in watched]
+    silence = (f"nothing on {' or '.join(watched)}" + " within {:g} s: is the service running, and does this "
+               f"session reach it? zenoh {where}")
+    started = time.monotonic()
     try:
-        while not done.wait(0.5):
-            pass
+        while not done.wait(WATCH_POLL):
+            waited = time.monotonic() - started
+            if seen[0]:
+                continue
+            if give_up is not None and waited >= give_up:
+                raise TransportError(silence.format(give_up))
+            if quiet_after is not None and waited >= quiet_after:
+                print(f"robustloc client: {silence.format(quiet_after)}; still waiting (Ctrl-C to stop)",
+                      file=sys.stderr, flush=True)
+                quiet_after = None
     except KeyboardInterrupt:
         pass
     finally:

@@ -48,7 +48,7 @@ from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.foxglove import FAN_CANDIDATES, FoxgloveView, add_foxglove_arguments, covariance_ellipse, view_from_args
 from robustloc.service.foxglove import subscribe as subscribe_view
-from robustloc.service.journal import check_creatable_dir
+from robustloc.service.journal import check_creatable_dir, make_dir
 from robustloc.sim.plots import map_axes
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
@@ -124,7 +124,7 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                            candidates=opts.candidates, estimator=opts.estimator, guard=opts.guard,
                            max_steps=opts.steps, journal=str(journal),
                            plan_candidates=0 if view is None else FAN_CANDIDATES)
-    opts.out.mkdir(parents=True, exist_ok=True)
+    make_dir(opts.out, "--out folder")
     for suffix in ("", "-wal", "-shm", ".lock"):
         p = Path(str(journal) + suffix)
         if p.exists():
@@ -303,6 +303,8 @@ def _run_demo(args: argparse.Namespace) -> int:
         raise ConfigError(f"--steps must be a positive integer, got {steps}")
     if args.seed < 0:
         raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
+    if not args.timeout > 0:
+        raise ConfigError(f"--timeout must be a positive number of seconds, got {args.timeout:g}")
     out = check_creatable_dir(args.out, "--out folder")
     opts = DemoOptions(out=out, camera=args.camera, steps=steps, seed=args.seed,
                        scenario=args.scenario, criterion=args.criterion or "posterior-d",

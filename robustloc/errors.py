@@ -35,6 +35,15 @@ class ConfigError(RobustlocError):
     """A configuration file or value is invalid."""
 
 
+class UsageError(ConfigError):
+    """A command line its parser refused (an unknown flag, a value of the wrong type);
+    ``prog`` names the command (``robustloc demo``)."""
+
+    def __init__(self, message: str, prog: str) -> None:
+        super().__init__(message)
+        self.prog = prog
+
+
 class WireError(RobustlocError):
     """A message on the wire (JSON payload, MAVLink frame) cannot be decoded."""
 

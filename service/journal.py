@@ -45,7 +45,7 @@ from robustloc.errors import ConfigError, StorageError
 from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHEMA, frame, write_all
 
 __all__ = ["KINDS", "SCHEMA", "INSERT", "ONE_STATEMENT", "Journal", "JournalError", "JournalEvent", "Durable",
-           "check_journal_path", "check_single_writer", "open_existing"]
+           "check_journal_path", "check_creatable_dir", "check_single_writer", "make_dir", "open_existing"]
 
 KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission", "control")
 WRITER = Path(__file__).with_name("journal_writer.py")
@@ -391,6 +391,17 @@ def check_creatable_dir(path: str | Path, what: str) -> Path:
         p = p.parent
     if not p.is_dir() or not os.access(p, os.W_OK | os.X_OK):
         raise ConfigError(f"cannot create the {what} {path}: {p} is in the way (not a writable directory)")
+    return path
+
+
+def make_dir(path: str | Path, what: str) -> Path:
+    """Create the directory ``path`` (and its parents) if missing; ConfigError naming
+    ``what`` if it cannot be (``/proc/x``, a read-only or full file system)."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot create the {what} {path}: {exc.strerror or exc}") from exc
     return path
 
 

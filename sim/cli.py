@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import math
 import signal
 import threading
 from typing import Any
@@ -23,9 +24,12 @@ def _param(text: str) -> tuple[str, float]:
     if not sep or not name:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
     try:
-        return name.strip().upper(), float(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"parameter {name}: {value!r} is not a number") from exc
+        number = float(value)
+    except ValueError:
+        number = math.nan
+    if not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"parameter {name}: {value!r} is not a finite number")
+    return name.strip().upper(), number
 
 
 def register(subparsers: Any) -> None:

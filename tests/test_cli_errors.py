@@ -50,6 +50,10 @@ UNKNOWN_JSON5 = '{ mode: "peer", bogus: 3 }\n'
     (["serve", "--tlog-dir", "{tmp}/afile/logs", "--journal", "{tmp}/j.db"], "tlog directory"),
     (["serve", "--lag", "2", "--journal", "{tmp}/j.db"], "lag"),
     (["compare", "--strategies", "bogus", "--out", "{tmp}/out"], "unknown rule"),
+    (["demo", "--out", "/proc/x", "--quiet"], "/proc/x"),
+    (["demo", "--timeout", "0", "--out", "{tmp}/out"], "--timeout"),
+    (["demo", "--timeout", "-1", "--out", "{tmp}/out"], "--timeout"),
+    (["client", "--zenoh-connect", "tcp/127.0.0.1:{free_port}", "watch", "--wait", "-1"], "--wait"),
 ])
 def test_bad_command_lines_are_one_line_errors_and_write_nothing(tmp_path, capsys, argv, says):
     (tmp_path / "afile").write_text("")
@@ -115,3 +119,27 @@ def test_a_full_disk_stops_serve_with_one_line_and_no_traceback(tmp_path, capsys
     assert code == 1 and len(err) == 1 and "disk is full" in err[0], err
     assert not [r for r in caplog.records if r.exc_info], "a traceback was logged"
     assert any("journal cannot write" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["compare", "--runs", "abc"], "robustloc compare: error: argument --runs: invalid int value: 'abc'"),
+    (["demo", "--estimator", "foo"], "robustloc demo: error: argument --estimator: invalid choice: 'foo'"),
+    (["sim", "--param", "SIM_BRG_ERR=abc"], "robustloc sim: error: argument --param: parameter SIM_BRG_ERR"),
+    (["sim", "--param", "SIM_BRG_ERR=nan"], "robustloc sim: error: argument --param: parameter SIM_BRG_ERR: 'nan' is not a finite"),
+    (["demo", "--bogus", "--out", "{tmp}/out"], "robustloc demo: error: unrecognized arguments: --bogus"),
+    (["client", "config", "bogus"], "robustloc client config: error: argument action: invalid choice"),
+    (["nosuch"], "robustloc: error: argument COMMAND: invalid choice: 'nosuch'"),
+])
+def test_a_command_line_the_parser_refuses_is_one_line_and_exit_1(tmp_path, capsys, argv, says):
+    code = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert code == 1 and out == "" and len(lines) == 1 and lines[0].startswith(says), err
+    assert "usage:" not in err and lines[0].endswith("--help)")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_help_is_still_argparses(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["demo", "--help"])
+    assert stop.value.code == 0 and capsys.readouterr().out.startswith("usage: robustloc demo")

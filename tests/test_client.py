@@ -4,6 +4,8 @@ config get/set, mission commands; refusals and silence are one line and exit 1."
 from __future__ import annotations
 
 import json
+import signal
+import threading
 
 import pytest
 from conftest import free_port, wait_until
@@ -68,3 +70,20 @@ def test_parse_changes():
         "candidates": 90, "criterion": "lookahead-d", "guard": False}
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         parse_changes(["candidates"])
+
+
+def test_watch_with_nothing_to_watch_says_so_or_gives_up(capsys):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    assert main(["client", "--zenoh-connect", ep, "watch", "--wait", "0.5"]) == 1
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1, err
+    assert "nothing on robustloc/estimate or robustloc/plan within 0.5 s" in err and ep in err
+    # without --wait it keeps waiting, saying so once after --timeout s (here until --count is met: never)
+    stop = threading.Timer(3.0, lambda: signal.raise_signal(signal.SIGINT))
+    stop.start()
+    try:
+        assert main(["client", "--zenoh-connect", ep, "--timeout", "0.3", "watch"]) == 0
+    finally:
+        stop.cancel()
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and "within 0.3 s" in err and "still waiting" in err, err
