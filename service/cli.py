@@ -11,6 +11,7 @@ import sys
 import threading
 import tomllib
 import time
+from pathlib import Path
 from typing import Any
 
 from robustloc.bridges import keys
@@ -27,6 +28,8 @@ from robustloc.service.config import RUNTIME_KEYS, ServiceConfig, load_config
 from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
 from robustloc.service.export import replay_journal, sigma_max
+from robustloc.service.journal import check_single_writer, open_existing
+from robustloc.service.recovery import journaled_estimator_config
 from robustloc.service.foxglove import FAN_CANDIDATES, add_foxglove_arguments, health_text, run_view, view_from_args
 from robustloc.service.foxglove import layout as foxglove_layout
 from robustloc.service.foxglove import subscribe as subscribe_view
@@ -119,7 +122,7 @@ def run_serve(args: argparse.Namespace) -> int:
         over["zenoh_mode"] = args.zenoh_mode
     if args.zenoh_multicast_scouting:
         over["zenoh_multicast_scouting"] = True
-    config = load_config(args.config, over, allow_unknown=args.allow_unknown)
+    config = with_readable_scenario(load_config(args.config, over, allow_unknown=args.allow_unknown))
     wants_view = args.foxglove is not None or args.foxglove_record is not None
     if wants_view and config.plan_candidates == 0:   # the view draws the scored candidates
         config = dataclasses.replace(config, plan_candidates=FAN_CANDIDATES)
@@ -173,6 +176,27 @@ def run_serve(args: argparse.Namespace) -> int:
         _restore_signals(old)
     print("robustloc serve: stopped cleanly", flush=True)
     return 0
+
+
+def with_readable_scenario(config: ServiceConfig) -> ServiceConfig:
+    """``config``, or, when its scenario cannot be read here but its journal recorded the
+    contents its mission resumes with (they win on a restart, docs/configuration.md),
+    ``config`` resolved to those, with a warning line; the ConfigError otherwise."""
+    try:
+        config.mission()
+        return config
+    except ConfigError as exc:
+        if not Path(config.journal).is_file():
+            raise
+        check_single_writer(config.journal)   # in use: that error, not this one
+        with open_existing(config.journal) as journal:
+            first = journal.first("config")
+        if first is None or not isinstance(first.payload.get("estimator", {}).get("mission"), dict):
+            raise
+        recorded = journaled_estimator_config([first], config, where=f"journal {config.journal}")
+        print(f"robustloc serve: warning: {exc}: the mission resumes with the contents the journal "
+              f"{config.journal} recorded", file=sys.stderr, flush=True)
+        return config.with_mission(recorded.mission())
 
 
 def start_line(config: ServiceConfig, zenoh_where: str, foxglove: str | None = None) -> str:

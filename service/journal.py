@@ -323,6 +323,15 @@ class Journal:
             if kinds is None or kind in kinds:
                 yield JournalEvent(seq, kind, vehicle, json.loads(payload), wall)
 
+    def first(self, kind: str) -> JournalEvent | None:
+        """The earliest durable event of ``kind`` (None if there is none)."""
+        rows = self._query("SELECT seq, kind, vehicle, payload, wall FROM events WHERE kind=? ORDER BY seq LIMIT 1",
+                           (kind,))
+        if not rows:
+            return None
+        seq, kind, vehicle, payload, wall = rows[0]
+        return JournalEvent(seq, kind, vehicle, json.loads(payload), wall)
+
     def count(self, kind: str | None = None) -> int:
         if kind is None:
             return int(self._query("SELECT COUNT(*) FROM events")[0][0])

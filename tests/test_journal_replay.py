@@ -152,7 +152,9 @@ def test_a_restart_keeps_the_journals_configuration_and_names_what_it_overrides(
 
 
 def test_serve_on_a_journal_warns_for_each_flag_it_overrides_and_starts_with_the_effective_values(tmp_path):
+    """A restart asking for another criterion and lag, its --scenario file gone since."""
     path, scenario, _live = _recorded_journal(tmp_path)
+    scenario.rename(tmp_path / "moved.toml")   # --scenario names a file gone: the journal kept its contents
     proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--vehicle", "1", "--journal", str(path),
                              "--criterion", "posterior-d", "--lag", "20", "--scenario", str(scenario),
                              "--candidates", "36", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
@@ -169,7 +171,9 @@ def test_serve_on_a_journal_warns_for_each_flag_it_overrides_and_starts_with_the
     assert proc.returncode == 0, err
     assert "criterion lookahead-d" in line and "lag 10" in line and "estimator graph" in line, line
     warnings = [w for w in err.splitlines() if w.startswith("robustloc serve: warning:")]
-    assert len(warnings) == 2, err
+    assert len(warnings) == 3, err
+    gone, = (w for w in warnings if "scenario file not found" in w)
+    assert "resumes with the contents the journal" in gone
     criterion, = (w for w in warnings if "--criterion posterior-d" in w)
     lag, = (w for w in warnings if "--lag 20" in w)
     assert "recorded criterion lookahead-d" in criterion and "config set" in criterion
