@@ -191,12 +191,13 @@ def with_readable_scenario(config: ServiceConfig) -> ServiceConfig:
         check_single_writer(config.journal)   # in use: that error, not this one
         with open_existing(config.journal) as journal:
             first = journal.first("config")
-        if first is None or not isinstance(first.payload.get("estimator", {}).get("mission"), dict):
+        recorded = None if first is None else first.payload.get("estimator")
+        if not isinstance(recorded, dict) or not isinstance(recorded.get("mission"), dict):
             raise
-        recorded = journaled_estimator_config([first], config, where=f"journal {config.journal}")
+        mission = journaled_estimator_config([first], config, where=f"journal {config.journal}").mission()
         print(f"robustloc serve: warning: {exc}: the mission resumes with the contents the journal "
               f"{config.journal} recorded", file=sys.stderr, flush=True)
-        return config.with_mission(recorded.mission())
+        return config.with_mission(mission)
 
 
 def start_line(config: ServiceConfig, zenoh_where: str, foxglove: str | None = None) -> str:

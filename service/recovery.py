@@ -167,7 +167,8 @@ class Recovery:
                     continue
                 try:   # keys of another version (not runtime settings now) are left out
                     known = {k: v for k, v in p["config"].items() if k in RUNTIME_KEYS and k not in VIEW_KEYS}
-                    self.config = self.config.with_changes(known, runtime_only=True)
+                    if known:
+                        self.config = self.config.with_changes(known, runtime_only=True)
                 except ConfigError as exc:   # refused now (tighter bounds): counted, the rest goes on
                     self.counters["restore.config_refused"] += 1
                     self.reject("config", f"journaled config #{ev.seq} refused on restore: {exc}", publish=False)
