@@ -13,6 +13,7 @@ from test_service import Mission
 
 from robustloc.bridges.messages import Estimate
 from robustloc.cli import main
+from robustloc import client as client_module
 from robustloc.client import parse_changes
 from robustloc.errors import ConfigError
 from robustloc.service.daemon import Service
@@ -72,14 +73,22 @@ def test_parse_changes():
         parse_changes(["candidates"])
 
 
-def test_watch_with_nothing_to_watch_says_so_or_gives_up(capsys):
+def test_watch_with_nothing_to_watch_says_so_or_gives_up(capsys, monkeypatch):
     ep = f"tcp/127.0.0.1:{free_port()}"
     assert main(["client", "--zenoh-connect", ep, "watch", "--wait", "0.5"]) == 1
     out, err = capsys.readouterr()
     assert out == "" and err.count("\n") == 1, err
     assert "nothing on robustloc/estimate or robustloc/plan within 0.5 s" in err and ep in err
-    # without --wait it keeps waiting, saying so once after --timeout s (here until --count is met: never)
-    stop = threading.Timer(3.0, lambda: signal.raise_signal(signal.SIGINT))
+    # without --wait it keeps waiting, saying so once after --timeout s; Ctrl-C right after
+    # that line (or after 60 s without it, and the assertion below fails)
+
+    def print_then_ctrl_c(*args, **kwargs):
+        print(*args, **kwargs)
+        if "still waiting" in " ".join(map(str, args)):
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(client_module, "print", print_then_ctrl_c, raising=False)
+    stop = threading.Timer(60.0, lambda: signal.raise_signal(signal.SIGINT))
     stop.start()
     try:
         assert main(["client", "--zenoh-connect", ep, "--timeout", "0.3", "watch"]) == 0
