@@ -9,7 +9,10 @@ path or a settings object's repr.
 from __future__ import annotations
 
 import logging
+import os
 import socket
+import subprocess
+import sys
 import threading
 
 import pytest
@@ -143,3 +146,15 @@ def test_help_is_still_argparses(capsys):
     with pytest.raises(SystemExit) as stop:
         main(["demo", "--help"])
     assert stop.value.code == 0 and capsys.readouterr().out.startswith("usage: robustloc demo")
+
+
+def test_a_reader_that_leaves_early_gets_no_traceback(tmp_path):
+    """``robustloc … | head``: stdout's reader has gone before the command writes."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        done = subprocess.run([sys.executable, "-m", "robustloc", "serve", "--print-config"], stdout=write_end,
+                              stderr=subprocess.PIPE, text=True, timeout=120, cwd=tmp_path)
+    finally:
+        os.close(write_end)
+    assert done.returncode == 1 and "Traceback" not in done.stderr and "BrokenPipe" not in done.stderr, done.stderr
