@@ -7,8 +7,11 @@ import dataclasses
 import json
 import logging
 import signal
+import sys
 import threading
+import tomllib
 import time
+from pathlib import Path
 from typing import Any
 
 from robustloc.bridges import keys
@@ -21,10 +24,12 @@ from robustloc.bridges.zenoh_session import (
 )
 from robustloc.errors import ConfigError, RobustlocError
 from robustloc.service import sdnotify
-from robustloc.service.config import load_config
+from robustloc.service.config import RUNTIME_KEYS, ServiceConfig, load_config
 from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
 from robustloc.service.export import replay_journal, sigma_max
+from robustloc.service.journal import check_single_writer, open_existing
+from robustloc.service.recovery import journaled_estimator_config
 from robustloc.service.foxglove import FAN_CANDIDATES, add_foxglove_arguments, health_text, run_view, view_from_args
 from robustloc.service.foxglove import layout as foxglove_layout
 from robustloc.service.foxglove import subscribe as subscribe_view
@@ -117,7 +122,7 @@ def run_serve(args: argparse.Namespace) -> int:
         over["zenoh_mode"] = args.zenoh_mode
     if args.zenoh_multicast_scouting:
         over["zenoh_multicast_scouting"] = True
-    config = load_config(args.config, over, allow_unknown=args.allow_unknown)
+    config = with_readable_scenario(load_config(args.config, over, allow_unknown=args.allow_unknown))
     wants_view = args.foxglove is not None or args.foxglove_record is not None
     if wants_view and config.plan_candidates == 0:   # the view draws the scored candidates
         config = dataclasses.replace(config, plan_candidates=FAN_CANDIDATES)
@@ -134,9 +139,9 @@ def run_serve(args: argparse.Namespace) -> int:
         with svc:
             # the vehicles' camera frames, for the view only (the service's estimator never reads them)
             subs = [] if view is None else subscribe_view(view, svc.session, config.prefix, service=False, truth=False)
-            print(f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
-                  f"criterion {config.criterion}, journal {config.journal}; "
-                  f"zenoh {svc.zenoh_where}" + ("" if view is None else f"; foxglove {view.where}"), flush=True)
+            for line in override_warnings(svc.core.overridden, over, _file_keys(args.config), config.journal):
+                print(line, file=sys.stderr, flush=True)
+            print(start_line(svc.core.config, svc.zenoh_where, None if view is None else view.where), flush=True)
             sdnotify.notify(f"READY=1\nSTATUS=serving vehicles {list(config.vehicles)}")
             watchdog = sdnotify.watchdog_interval()
             next_report = time.monotonic() + WAIT_REPORT
@@ -171,6 +176,63 @@ def run_serve(args: argparse.Namespace) -> int:
         _restore_signals(old)
     print("robustloc serve: stopped cleanly", flush=True)
     return 0
+
+
+def with_readable_scenario(config: ServiceConfig) -> ServiceConfig:
+    """``config``, or, when its scenario cannot be read here but its journal recorded the
+    contents its mission resumes with (they win on a restart, docs/configuration.md),
+    ``config`` resolved to those, with a warning line; the ConfigError otherwise."""
+    try:
+        config.mission()
+        return config
+    except ConfigError as exc:
+        if not Path(config.journal).is_file():
+            raise
+        check_single_writer(config.journal)   # in use: that error, not this one
+        with open_existing(config.journal) as journal:
+            first = journal.first("config")
+        recorded = None if first is None else first.payload.get("estimator")
+        if not isinstance(recorded, dict) or not isinstance(recorded.get("mission"), dict):
+            raise
+        mission = journaled_estimator_config([first], config, where=f"journal {config.journal}").mission()
+        print(f"robustloc serve: warning: {exc}: the mission resumes with the contents the journal "
+              f"{config.journal} recorded", file=sys.stderr, flush=True)
+        return config.with_mission(mission)
+
+
+def start_line(config: ServiceConfig, zenoh_where: str, foxglove: str | None = None) -> str:
+    """The line ``serve`` prints once it runs: the effective values (a resumed journal's)."""
+    return (f"robustloc serve: prefix {config.prefix}, vehicles {list(config.vehicles)}, "
+            f"criterion {config.criterion}, estimator {config.estimator}, lag {config.lag}, "
+            f"scenario {config.scenario}, journal {config.journal}; zenoh {zenoh_where}"
+            + ("" if foxglove is None else f"; foxglove {foxglove}"))
+
+
+def _file_keys(path: str | None) -> set[str]:
+    """The [service] keys a --config file sets (it was read and checked already)."""
+    if path is None:
+        return set()
+    with open(path, "rb") as fh:
+        return set(tomllib.load(fh).get("service", {}))
+
+
+def override_warnings(overridden: dict[str, tuple[str, str]], flags: dict[str, Any], file_keys: set[str],
+                      journal: str) -> list[str]:
+    """One warning line for each setting asked for by a flag or the --config file that the
+    resumed journal's recorded one overrides (``Recovery.overridden``)."""
+    lines = []
+    for key, (asked, recorded) in overridden.items():
+        if key in flags:
+            what = "--no-guard" if key == "guard" else f"--{key.replace('_', '-')} {asked}"
+        elif key in file_keys:
+            what = f"{key} = {asked} of --config"
+        else:
+            continue
+        how = ("robustloc client config set changes it live" if key in RUNTIME_KEYS
+               else "to use it, start a new --journal")
+        lines.append(f"robustloc serve: warning: the journal {journal} overrides {what}: the mission resumes with "
+                     f"its recorded {key} {recorded} ({how})")
+    return lines
 
 
 def _stop_on_signals() -> tuple[threading.Event, dict]:
