@@ -8,8 +8,10 @@ path or a settings object's repr.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -17,7 +19,7 @@ import threading
 
 import pytest
 import zenoh
-from conftest import free_port, query_json, wait_until, zenoh_config
+from conftest import free_port, wait_until, zenoh_config
 
 from robustloc.cli import main
 from robustloc.service import journal as journal_module
@@ -102,20 +104,33 @@ def test_a_full_disk_stops_serve_with_one_line_and_no_traceback(tmp_path, capsys
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     replies: list[dict] = []
 
+    served = threading.Event()
+
     def changes() -> None:
         # valid config changes, each journaled, until the page left in the file is full
-        with zenoh.open(zenoh_config(connect=(endpoint,))) as s:
-            if wait_until(lambda: list(s.info.peers_zid()), 20):
-                replies.append(query_json(s, "robustloc/service/state"))
-                for i in range(500):
-                    if not list(s.get("robustloc/service/config", payload=f'{{"candidates": {100 + i}}}'.encode(),
-                                      timeout=2)):
-                        return
+        try:
+            with zenoh.open(zenoh_config(connect=(endpoint,))) as s:
+                # connected before the service has declared its queryables: ask until it answers
+                state = lambda: [r for r in s.get("robustloc/service/state", timeout=2) if r.ok is not None]  # noqa: E731
+                if wait_until(lambda: list(s.info.peers_zid()), 60) and wait_until(lambda: state(), 60):
+                    replies.append(json.loads(state()[0].ok.payload.to_bytes()))
+                    for i in range(500):
+                        if not list(s.get("robustloc/service/config", payload=f'{{"candidates": {100 + i}}}'.encode(),
+                                          timeout=2)):
+                            return
+        finally:
+            # never connected, or the disk never filled: stop serve (SIGTERM, its clean stop)
+            # so that the test fails on its assertions instead of hanging
+            if not served.wait(30):
+                os.kill(os.getpid(), signal.SIGTERM)
 
     helper = threading.Thread(target=changes, daemon=True)
     helper.start()
-    with caplog.at_level(logging.INFO):
-        code = main(["serve", "--journal", str(tmp_path / "j.db"), "--zenoh-listen", endpoint, "--vehicle", "1"])
+    try:
+        with caplog.at_level(logging.INFO):
+            code = main(["serve", "--journal", str(tmp_path / "j.db"), "--zenoh-listen", endpoint, "--vehicle", "1"])
+    finally:
+        served.set()
     helper.join(10)
     err = [line for line in capsys.readouterr().err.strip().splitlines() if line]
     assert replies, "the service never answered"
