@@ -17,7 +17,7 @@ from robustloc.errors import ConfigError, RobustlocError, StorageError
 from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT
 from robustloc.service.intake import MAX_PAYLOAD
-from robustloc.service.vehicles import NOT_READY_COMMANDS, Control, Link, Mission
+from robustloc.service.vehicles import NOT_READY_COMMANDS, Control, Link, Mission, Phase
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
 _MISSION = {"type": "object", "required": ["state", "reason", "steps", "max_steps", "paused_by_operator"],
@@ -40,9 +40,13 @@ REPLY_SCHEMAS = {
     },
     "health": {
         "title": "ServiceHealth", "description": "ok or degraded, and why (service/health).", "type": "object",
-        "required": ["status", "worker_alive", "mission", "vehicles_lost", "vehicles_rebooted", "uptime_s"],
-        "properties": {"status": {"enum": ["ok", "degraded"]}, "worker_alive": {"type": "boolean"},
+        "required": ["status", "reasons", "worker_alive", "mission", "vehicles_waiting", "vehicles_without_bearings",
+                     "vehicles_lost", "vehicles_rebooted", "uptime_s"],
+        "properties": {"status": {"enum": ["ok", "degraded"]}, "reasons": {"type": "array", "items": {"type": "string"}},
+                       "worker_alive": {"type": "boolean"},
                        "mission": {"enum": [s.value for s in Mission]},
+                       "vehicles_waiting": {"type": "array", "items": {"type": "integer"}},
+                       "vehicles_without_bearings": {"type": "array", "items": {"type": "integer"}},
                        "vehicles_lost": {"type": "array", "items": {"type": "integer"}},
                        "vehicles_rebooted": {"type": "array", "items": {"type": "integer"}},
                        "vehicles_not_ready": {"type": "array", "items": {"type": "integer"}},
@@ -139,6 +143,13 @@ class ServiceApi:
             if self.mission != Mission.RUNNING:
                 self._set_mission(Mission.RUNNING, command)
             for vs in self.vehicles.values():
+                if vs.phase == Phase.NO_BEARINGS and vs.control == Control.SERVICE:
+                    # another max_moves_without_bearing moves (a sensor that measures only
+                    # on arrival): journaled, so a restore counts the same
+                    why = f"{command}: vehicle {vs.vehicle} held for want of bearings may move again"
+                    self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": why},
+                                        vehicle=vs.vehicle)
+                    self._count_blind_afresh(vs, why)
                 if vs.link == Link.READY:
                     self._resume_vehicle(vs, now)
         elif command == "pause":
@@ -219,8 +230,19 @@ class ServiceApi:
         not_ready = [v for v, vs in self.vehicles.items() if self.mission == Mission.RUNNING
                      and vs.link == Link.CONFIGURING and vs.control == Control.SERVICE
                      and vs.configure_commands >= NOT_READY_COMMANDS]
-        status = "ok" if worker_alive and not lost and not rebooted and not not_ready else "degraded"
-        return {"status": status, "worker_alive": worker_alive, "mission": self.mission,
+        # configured but never heard: no heartbeat since the service started
+        waiting = [v for v, vs in self.vehicles.items() if vs.link == Link.WAITING]
+        # held: they moved max_moves_without_bearing times in a row without a new bearing
+        blind = [v for v, vs in self.vehicles.items() if vs.phase == Phase.NO_BEARINGS]
+        reasons = ([] if worker_alive else ["the worker is not alive"]) + [
+            f"vehicle {v}: {why}" for group, why in (
+                (waiting, "never heard (waiting for its heartbeat)"), (lost, "heartbeat lost"),
+                (rebooted, "rebooted, out of the mission"), (not_ready, "not ready (GUIDED and arming refused)"),
+                (blind, f"no bearings: held after {self.config.max_moves_without_bearing} moves without one"))
+            for v in group]
+        status = "degraded" if reasons else "ok"
+        return {"status": status, "reasons": reasons, "worker_alive": worker_alive, "mission": self.mission,
+                "vehicles_waiting": waiting, "vehicles_without_bearings": blind,
                 "vehicles_lost": lost, "vehicles_rebooted": rebooted, "vehicles_not_ready": not_ready,
                 "vehicles_paused_by_operator": [v for v, vs in self.vehicles.items() if vs.control == Control.OPERATOR],
                 "paused_by_operator": self.counters.get("vehicle.paused_by_operator", 0), "uptime_s": round(now - self.started_wall, 3),

@@ -88,6 +88,7 @@ class ServiceConfig:
     arrival_tolerance: float = 0.0          # m; 0 = 10 % of the step
     arrival_timeout: float = 10.0           # s wall before a target is re-sent
     max_resends: int = 2                    # re-sends before the step is reported and re-planned
+    max_moves_without_bearing: int = 2      # moves in a row without a new bearing of its own; then the vehicle is held
     bearing_timeout: float = 5.0            # s wall waiting for the bearing after arrival
     heartbeat_timeout: float = 3.0          # s without vehicle heartbeat -> stop commanding
     command_retry: float = 1.0              # s between GUIDED/arm retries
@@ -217,7 +218,7 @@ def _validate(c: ServiceConfig) -> None:
             raise ConfigError(f"{name} must be in {lo}..{hi}, got {v}")
     if not 0 <= c.plan_candidates <= MAX_SHOWN_CANDIDATES:
         raise ConfigError(f"plan_candidates must be in 0..{MAX_SHOWN_CANDIDATES}, got {c.plan_candidates}")
-    for name in ("max_steps", "max_resends"):
+    for name in ("max_steps", "max_resends", "max_moves_without_bearing"):
         if not 0 <= getattr(c, name) <= MAX_COUNT:
             raise ConfigError(f"{name} must be in 0..{MAX_COUNT}, got {getattr(c, name)}")
     if not math.isfinite(c.sigma_floor) or not (c.sigma_floor == -1.0 or 0.0 <= c.sigma_floor < math.pi):

@@ -47,6 +47,8 @@ MAX_REJECTIONS = 50
 #: s: within a burst, at most one diagnostics message per rejection key this often; the
 #: first refusal of a burst is published at once, the rest carry their count (``suppressed``)
 DIAGNOSTICS_INTERVAL = 0.1
+#: the reason of an idle mission that autostart will start when a vehicle is heard
+AUTOSTART_WAITING = "autostart: waiting for a vehicle's heartbeat"
 
 
 class Outputs(Protocol):
@@ -123,7 +125,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.bearing_keys = PayloadKeys(config.bearing_key, config.vehicles) if config.bearing_key else None
         self._restore()
         if self.mission == Mission.IDLE and config.autostart:
-            self._set_mission(Mission.RUNNING, "autostart")
+            # started by the first vehicle's heartbeat (:meth:`_on_heartbeat`), not before
+            self.mission_reason = AUTOSTART_WAITING
 
     def reject(self, key: str, reason: str, publish: bool = True) -> None:
         """Count a refused input under ``rejected.<key>`` and keep its reason; ``publish``:
@@ -179,9 +182,11 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         with the update, they make the plans a function of the journal (:meth:`_replan`)."""
         if self.mission != Mission.RUNNING:
             return {}
+        looking = {v for kind, v, _ev in self._staged if kind == "bearing"}
         return {str(vs.vehicle): list(vs.telemetry[-1]) for vs in self.vehicles.values()
                 if vs.phase in (Phase.IDLE, Phase.COMPLETING) and vs.link == Link.READY and vs.telemetry
-                and self._looked(vs, now, staged=True)}
+                and self._looked(vs, now, staged=True)
+                and (vs.vehicle in looking or not vs.starved(self.config.max_moves_without_bearing))}
 
     def flush(self, now: float) -> None:
         """Apply the staged events, run one estimator update, plan every idle vehicle (in
@@ -258,6 +263,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.counters["updates"] += 1
         self.snapshot = snap
         self.last_update_wall = now
+        for vs in self.vehicles.values():
+            if vs.phase == Phase.NO_BEARINGS and vs.bearings_used > vs.bearings_at_plan:
+                self._unhold(vs, "a bearing of its own came")
         for vs in completed:
             vs.steps += 1
             vs.phase, vs.target, vs.arrival_time = Phase.IDLE, None, None
@@ -273,10 +281,13 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
     def _tolerance(self) -> float:
         return self.config.arrival_tolerance or 0.1 * self._step()
 
-    def _can_plan(self, vs: VehicleState, now: float) -> bool:
+    def _can_plan(self, vs: VehicleState, now: float, blind: bool = False) -> bool:
+        """``vs`` is to be planned now; ``blind``: even if it has already made
+        ``max_moves_without_bearing`` moves in a row without a new bearing (then
+        :meth:`_plan_and_send` holds it instead)."""
         return (vs.phase == Phase.IDLE and vs.link == Link.READY and vs.control == Control.SERVICE
                 and self.mission == Mission.RUNNING and bool(vs.telemetry)
-                and self._looked(vs, now))
+                and self._looked(vs, now) and (blind or not vs.starved(self.config.max_moves_without_bearing)))
 
     def _looked(self, vs: VehicleState, now: float, staged: bool = False) -> bool:
         """The vehicle's first look before its first move: the estimator has a bearing of
@@ -305,6 +316,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if self.config.plan_candidates:
             self._unshown[vs.vehicle] = dec   # its scored grid: :meth:`_shown`, once the target is sent
         vs.target, vs.heading, vs.phase, vs.resends = target, heading, Phase.MOVING, 0
+        vs.count_plan()
         return plan
 
     def _shown(self, plan: Plan) -> Plan:
@@ -325,7 +337,13 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.out.publish("plan", self._shown(plan).to_bytes())
 
     def _plan_and_send(self, vs: VehicleState, now: float) -> None:
-        if not self._can_plan(vs, now):
+        """Plan ``vs`` and send its target, or hold it if that would be one move too many
+        without a new bearing (every re-plan, and the first move without a first look, goes
+        through here)."""
+        if not self._can_plan(vs, now, blind=True):
+            return
+        if vs.starved(self.config.max_moves_without_bearing):
+            self._hold_for_bearings(vs, now)
             return
         plan = self._decide(vs)
         self.journal.append("plan", journaled_plan(plan), vehicle=vs.vehicle)

@@ -127,6 +127,7 @@ class Recovery:
                 vs = self.vehicles.get(ev.vehicle)
                 if vs is not None:
                     vs.control, vs.control_reason = Control(p["control"]), p.get("reason", "")
+                    vs.blind_moves = 0   # handed back (a resume): its moves without a bearing count afresh
                 continue
             if ev.kind == "mission":
                 self.mission, self.mission_reason = Mission(p["state"]), p.get("reason", "")
@@ -136,6 +137,7 @@ class Recovery:
             if ev.kind == "plan" and vs is not None:
                 vs.target, vs.heading = tuple(p["target"][:2]), p["heading"]
                 vs.phase, vs.plan_time = Phase.MOVING, float(p["time"])
+                vs.count_plan()
                 self.last_plan[v] = Plan.from_dict(p)
                 planned.add(v)
                 continue
@@ -187,7 +189,8 @@ class Recovery:
         plans = []
         for vs in self.vehicles.values():
             sample = plan_from.get(str(vs.vehicle))
-            if sample is None or vs.phase != Phase.IDLE or self.mission != Mission.RUNNING:
+            if sample is None or vs.phase != Phase.IDLE or self.mission != Mission.RUNNING \
+                    or vs.starved(self.config.max_moves_without_bearing):
                 continue
             vs.telemetry.append(tuple(float(c) for c in sample))
             try:

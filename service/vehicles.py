@@ -14,6 +14,9 @@ Step of a vehicle (:class:`Phase`)::
     (SET_POSITION_TARGET_LOCAL_NED, type_mask 3580) -> awaiting-bearing (arrived within
     tolerance) -> completing (its bearing is staged) -> idle (the update took it; plan the
     next step) ... -> done (step or covariance budget met); out (rebooted)
+    idle -> no-bearings (``max_moves_without_bearing`` moves made without a new bearing of
+    its own: held, HOLD commanded) -> idle (a bearing of its own came, or a resume: GUIDED
+    again, planned)
 
 Control (:class:`Control`): the ground station always wins. A mode change, disarm or
 failsafe of a ready vehicle that the service did not command puts that vehicle in
@@ -21,7 +24,11 @@ failsafe of a ready vehicle that the service did not command puts that vehicle i
 ``service/health``; from then on the service sends it nothing (no mode, no arm, no
 target) until ``{"command": "resume", "vehicle": N}``. The one configured exception,
 ``auto_resume_after_own_failsafe``, applies only to a vehicle whose heartbeat the service
-had lost: the failsafe was then most likely the service's own link's.
+had lost: the failsafe was then most likely the service's own link's. A mode or arming
+change the service commanded itself (HOLD at a stop, a hold for want of bearings) is
+expected until a heartbeat shows it (:attr:`VehicleState.own_change`): it is never taken
+for an operator's, and until it shows, a heartbeat from before it does not make the
+vehicle ready.
 
 Mission (:class:`Mission`): idle -> running <-> paused; -> stopped; -> completed. Every
 mission transition is journaled with its cause (:meth:`VehicleControl._set_mission`);
@@ -102,6 +109,7 @@ class Phase(enum.StrEnum):
     COMPLETING = "completing"
     DONE = "done"
     OUT = "out"
+    NO_BEARINGS = "no-bearings"   # held: it moved max_moves_without_bearing times without a new bearing
 
 
 class Control(enum.StrEnum):
@@ -164,6 +172,11 @@ class VehicleState:
     origin_asked: bool = False        # the service's request for the origin awaits its COMMAND_ACK
     unmapped: list = field(default_factory=list)   # Unix-stamped Bearings before the first SYSTEM_TIME
     bearings_used: int = 0           # its bearings the estimator took (its first look is one)
+    blind_moves: int = 0             # moves planned in a row without a new bearing of its own
+    bearings_at_plan: int = 0        # bearings_used when it was last planned
+    #: a mode or arming change the service commanded and no heartbeat has shown yet:
+    #: (mode or None, armed or None, wall s it was sent)
+    own_change: tuple[int | None, bool | None, float] | None = None
     steps: int = 0
     last_bearing_time: float = -math.inf
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
@@ -214,6 +227,21 @@ class VehicleState:
             self.accepted = {k: v for k, v in self.accepted.items() if v[0] >= horizon}
             self._prune_at = max(4096, 2 * len(self.accepted))   # amortised O(1)
 
+    def count_plan(self) -> None:
+        """A new target was planned (live, or read back from the journal): a move without a
+        new bearing since the last plan is one more blind move, one after a bearing none."""
+        self.blind_moves = self.blind_moves + 1 if self.bearings_used == self.bearings_at_plan else 0
+        self.bearings_at_plan = self.bearings_used
+
+    def starved(self, limit: int) -> bool:
+        """Its next move would be one more than ``limit`` in a row without a new bearing."""
+        return self.bearings_used == self.bearings_at_plan and self.blind_moves >= limit
+
+    def shows_own(self, mode: int | None, armed: bool) -> bool:
+        """A heartbeat of ``mode`` / ``armed`` shows the change the service commanded itself."""
+        want = self.own_change
+        return want is not None and (want[0] is None or want[0] == mode) and (want[1] is None or want[1] == armed)
+
     def seen(self, key: tuple) -> float | None:
         """The azimuth accepted under ``key``, or None."""
         hit = self.accepted.get(hash(key))
@@ -250,7 +278,7 @@ class VehicleState:
             "poses": len(self.pose_times) if self.pose_times is not None else 0,
             "origin": None if self.origin is None else list(self.origin),
             "other_systems": sorted(self.other_systems),
-            "configure_commands": self.configure_commands,
+            "configure_commands": self.configure_commands, "moves_without_bearing": self.blind_moves,
             "status_text": self.status_text,
         }
 
@@ -301,6 +329,8 @@ class VehicleControl:
                     self.reject("mavlink", f"vehicle {vehicle} refused the request for its GPS_GLOBAL_ORIGIN: "
                                            f"result {tm.result}")
             elif not tm.accepted:
+                if vs.own_change is not None and tm.command in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM):
+                    vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
                 self.reject("mavlink", f"vehicle {vehicle} refused command {tm.command}: result {tm.result}")
         elif isinstance(tm, SystemTime):
             if tm.unix > 0 and math.isfinite(tm.unix):
@@ -403,12 +433,16 @@ class VehicleControl:
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed
-        # while a mission runs the service only asks for GUIDED and for arming (its on_complete
-        # action ends the mission and leaves the vehicle to be configured again): a change to
-        # another mode, or a disarm, is someone else's, also while it is still configuring the
-        # vehicle (a ground station taking a vehicle whose arming keeps failing); entering or
-        # leaving INITIALISING is the autopilot's own (re)boot, which its clock tells
-        uncommanded = before is not None and autopilot.Mode.INITIALISING not in (before[0], vs.mode) and (
+        own = vs.shows_own(vs.mode, vs.armed)
+        if own:   # the change the service commanded itself (a stop's HOLD, a hold for bearings)
+            vs.own_change = None
+        # while a mission runs the service only asks for GUIDED and for arming, and for the
+        # changes it expects in own_change (its on_complete action, a hold for want of
+        # bearings; the vehicle is then configured again): a change to another mode, or a
+        # disarm, is someone else's, also while it is still configuring the vehicle (a ground
+        # station taking a vehicle whose arming keeps failing); entering or leaving
+        # INITIALISING is the autopilot's own (re)boot, which its clock tells
+        uncommanded = not own and before is not None and autopilot.Mode.INITIALISING not in (before[0], vs.mode) and (
             (vs.mode != before[0] and vs.mode != GUIDED) or (before[1] and not vs.armed))
         if vs.link in (Link.WAITING, Link.LOST):
             back = vs.link == Link.LOST
@@ -421,6 +455,8 @@ class VehicleControl:
             vs.link = Link.CONFIGURING
             if back:
                 vs.back_wall = now
+            elif self.mission == Mission.IDLE and self.config.autostart:
+                self._set_mission(Mission.RUNNING, f"autostart: vehicle {vehicle} heard")
         if (uncommanded or (vs.link == Link.READY and not guided)) and self._commanding(vs):
             # the service did not command this: a pilot, a ground station, a failsafe, a reboot.
             # Seen just after the link came back (heartbeats of the outage arrive first), it is
@@ -522,6 +558,11 @@ class VehicleControl:
         controls while the mission runs (a ground station's choice stands otherwise)."""
         if not vs.clock_checked:
             return   # until a telemetry sample in order (:meth:`handle_mavlink`)
+        if vs.own_change is not None:
+            if now - vs.own_change[2] <= self.config.heartbeat_timeout:
+                return   # its own HOLD (or disarm) is on the way: the last heartbeat predates it
+            vs.own_change = None   # no heartbeat showed it: lost on the way, or refused
+            self.counters["vehicle.own_change_unseen"] += 1
         if vs.mode == GUIDED and vs.armed and vs.control == Control.SERVICE:
             vs.link, vs.ready_wall, vs.commanded = Link.READY, now, True
             vs.configure_commands = 0
@@ -529,8 +570,8 @@ class VehicleControl:
             if self.mission == Mission.RUNNING:
                 self._resume_vehicle(vs, now)
             return
-        if vs.control != Control.SERVICE or self.mission != Mission.RUNNING:
-            return
+        if vs.control != Control.SERVICE or self.mission != Mission.RUNNING or vs.phase == Phase.NO_BEARINGS:
+            return   # an operator's, no mission, or held until a bearing comes
         if now - vs.last_command_wall < self.config.command_retry:
             return
         vs.last_command_wall = now
@@ -597,10 +638,43 @@ class VehicleControl:
             if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING):
                 self.counters[f"command.on_complete_{action}"] += 1
                 log.info("vehicle %d: %s (%s)", vs.vehicle, action, reason)
-                self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd))
-                # its own command, not an operator's: a restarted mission configures it again
-                vs.link = Link.CONFIGURING
+                self._command_own(vs, cmd, self.clock())
         self.out.commands_sent()
+
+    def _command_own(self, vs: VehicleState, cmd: SetMode | Arm, now: float) -> None:
+        """Send ``vs`` a mode change or a disarm of the service's own (HOLD, RTL, disarm) and
+        expect it: the heartbeat that shows it is no operator's, and a heartbeat from before
+        it does not make the vehicle ready (:meth:`_configure`); a resumed mission
+        configures the vehicle again."""
+        vs.own_change = (cmd.mode, None, now) if isinstance(cmd, SetMode) else (None, cmd.arm, now)
+        self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd))
+        vs.link = Link.CONFIGURING
+
+    def _hold_for_bearings(self, vs: VehicleState, now: float) -> None:
+        """``vs`` moved ``max_moves_without_bearing`` times in a row without a new bearing
+        of its own (a dead or unreachable sensor): no further move; HOLD where it is (the
+        on_complete hold), health degraded, until a bearing of its own comes or a resume."""
+        n = vs.blind_moves
+        vs.phase, vs.target, vs.arrival_time = Phase.NO_BEARINGS, None, None
+        self.counters["vehicle.held_no_bearings"] += 1
+        self.reject("mission", f"vehicle {vs.vehicle}: no bearings ({n} moves without a new bearing of its "
+                               "own): held (HOLD) until one comes")
+        self._command_own(vs, SetMode(HOLD), now)
+        self.out.commands_sent()
+
+    def _count_blind_afresh(self, vs: VehicleState, why: str) -> None:
+        """After a control event (journaled: a restore counts the same): its moves without a
+        bearing count from 0, and one held for want of bearings may move again."""
+        vs.blind_moves = 0
+        if vs.phase == Phase.NO_BEARINGS:
+            self._unhold(vs, why)
+
+    def _unhold(self, vs: VehicleState, why: str) -> None:
+        """A vehicle held for want of bearings may move again (``why``): configured to GUIDED
+        at the next tick, then planned."""
+        vs.phase, vs.last_command_wall, vs.configure_commands = Phase.IDLE, -math.inf, 0
+        self.counters["vehicle.bearings_back"] += 1
+        log.info("vehicle %d: %s: moving again", vs.vehicle, why)
 
     def shutdown(self) -> None:
         """The service is stopping (SIGTERM, Ctrl-C): a running mission's vehicles get the
@@ -634,6 +708,7 @@ class VehicleControl:
         self.counters["vehicle.resumed"] += 1
         self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": reason},
                             vehicle=vs.vehicle)
+        self._count_blind_afresh(vs, reason)
         if vs.link == Link.READY:
             vs.link = Link.CONFIGURING
         vs.last_command_wall, vs.configure_commands = -math.inf, 0

@@ -256,7 +256,9 @@ def test_a_write_under_a_wildcard_changes_nothing_and_is_one_counted_refusal(tmp
     service_keys = sorted(keys.service_queryable("robustloc", n) for n in keys.SERVICE_QUERYABLES)
     try:
         with Service(config, session=pair.a) as svc:
-            assert wait_until(lambda: svc.snapshot().get("mission", {}).get("state") == "running", 5)
+            # no vehicle is heard: autostart waits, so the mission is started by hand
+            assert svc.snapshot()["mission"]["state"] == "idle"
+            assert query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "start"})["ok"]
             events = svc.core.journal.appended
             writes = [("robustloc/service/*", {"command": "pause"}), ("robustloc/**", {"command": "stop"}),
                       ("**", {"candidates": 90}), ("robustloc/*/mission", {"command": "pause"}),

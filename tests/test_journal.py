@@ -208,11 +208,11 @@ def test_service_worker_stops_on_a_journal_failure(tmp_path):
         config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), max_steps=0)
         with Service(config, session=pair.a) as svc:
             svc.journal._query("PRAGMA query_only=1")
-            svc._enqueue(("query", "mission", _NoReply(), b'{"command": "pause"}'))
+            svc._enqueue(("query", "mission", _NoReply(), b'{"command": "start"}'))
             assert wait_until(lambda: svc.error is not None, 5)
             assert isinstance(svc.error, JournalError)
             assert time.monotonic() - svc._alive > WATCHDOG     # the heartbeat thread goes quiet
-            assert svc.core.mission != "paused"                   # not applied without its journal row
+            assert svc.core.mission == "idle"                     # not applied without its journal row
     finally:
         pair.b.close()
         pair.a.close()
