@@ -433,8 +433,11 @@ class VehicleControl:
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed
-        own = vs.shows_own(vs.mode, vs.armed)
-        if own:   # the change the service commanded itself (a stop's HOLD, a hold for bearings)
+        # the change the service commanded itself (a stop's HOLD, a hold for bearings): only
+        # the part it commanded (a HOLD is its own, a disarm with it is not)
+        own_mode, own_disarm = False, False
+        if vs.shows_own(vs.mode, vs.armed):
+            own_mode, own_disarm = vs.own_change[0] is not None, vs.own_change[1] is False
             vs.own_change = None
         # while a mission runs the service only asks for GUIDED and for arming, and for the
         # changes it expects in own_change (its on_complete action, a hold for want of
@@ -442,8 +445,9 @@ class VehicleControl:
         # disarm, is someone else's, also while it is still configuring the vehicle (a ground
         # station taking a vehicle whose arming keeps failing); entering or leaving
         # INITIALISING is the autopilot's own (re)boot, which its clock tells
-        uncommanded = not own and before is not None and autopilot.Mode.INITIALISING not in (before[0], vs.mode) and (
-            (vs.mode != before[0] and vs.mode != GUIDED) or (before[1] and not vs.armed))
+        uncommanded = before is not None and autopilot.Mode.INITIALISING not in (before[0], vs.mode) and (
+            (vs.mode != before[0] and vs.mode != GUIDED and not own_mode) or (before[1] and not vs.armed
+                                                                              and not own_disarm))
         if vs.link in (Link.WAITING, Link.LOST):
             back = vs.link == Link.LOST
             log.info("vehicle %d heartbeat %s", vehicle, "back" if back else "seen")

@@ -31,9 +31,9 @@ class Rovers:
     """A ServiceCore for vehicles 1 and 2 driven by hand (heartbeat GUIDED armed, telemetry
     at each target, a bearing of the source at (0, 1)), on a clock the test moves."""
 
-    def __init__(self, tmp_path, vehicles=(1, 2)) -> None:
+    def __init__(self, tmp_path, vehicles=(1, 2), **cfg) -> None:
         self.config = ServiceConfig(vehicles=vehicles, journal=str(tmp_path / "j.db"), max_steps=0, candidates=36,
-                                    refine=False)
+                                    refine=False, **cfg)
         self.journal = Journal(self.config.journal)
         self.out = FakeOutputs()
         self.now = 100.0
