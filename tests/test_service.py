@@ -274,7 +274,8 @@ def test_serve_cli_sigterm_exits_zero_and_replay_prints(tmp_path):
     assert proc.returncode == 0, err
     assert "stopped cleanly" in out
     with Journal(journal) as j:
-        assert j.count("config") == 1 and j.count("mission") == 1
+        # no vehicle was heard: autostart waited, so no mission transition was journaled
+        assert j.count("config") == 1 and j.count("mission") == 0
     # bad config: one line, exit 1, nothing written
     bad = subprocess.run([sys.executable, "-m", "robustloc.cli", "serve", "--candidates", "-1", "--journal",
                           str(tmp_path / "never.db")], capture_output=True, text=True, timeout=60)
