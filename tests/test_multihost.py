@@ -294,9 +294,11 @@ def test_three_hosts_in_network_namespaces_joined_only_through_a_router(tmp_path
         procs.append(hosts.run("service", "serve", "--journal", str(journal), "--max-steps", str(steps),
                                "--prefix", FLEET, "--zenoh-config", svc_conf))
         procs[-1].wait_for("robustloc serve: prefix")
-        # the operator sees the service across its link before the vehicle is even there
+        # the operator sees the service across its link before the vehicle is even there (and
+        # that it waits for it: autostart starts the mission when the vehicle is heard)
         status = _client(hosts, op_conf, "status")
-        assert status["mission"]["state"] == "running" and sum(status["mission"]["steps"].values()) == 0
+        assert status["mission"]["state"] == "idle" and sum(status["mission"]["steps"].values()) == 0
+        assert status["health"]["status"] == "degraded" and status["health"]["vehicles_waiting"] == [1]
         hosts.link("operator", up=False)   # cut: the vehicle side must not notice
         assert "robustloc client: error:" in _client(hosts, op_conf, "status", timeout=2, ok=False)
         procs.append(hosts.run("vehicle", "sim", "--zenoh-config", veh_conf, "--prefix", FLEET, "--seed", "3"))
