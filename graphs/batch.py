@@ -169,6 +169,42 @@ def solve_source(positions, azimuths, sigmas, loss: str = "none", k: float = 3.0
     return SourceSolution(best_s, best_chi, info, z, len(cand) + len(picked))
 
 
+#: rounds of :func:`solve_source_gated` (gate, re-solve on the rest) before its set is kept
+GATE_ROUNDS = 3
+
+
+def solve_source_gated(positions, azimuths, sigmas, loss: str = "none", k: float = 3.0, gate: float = 0.0,
+                       extra=(), refine: int = 4) -> tuple[SourceSolution, np.ndarray]:
+    """:func:`solve_source` with the outlier gate at its own optimum: (solution, keep).
+
+    Bearings whose whitened residual at the solution exceeds ``gate`` are left out and the
+    source re-solved on the rest (from that solution), until the set is stable or for
+    GATE_ROUNDS rounds; ``keep`` (K,) bool is the final set, the solution's chi^2 and
+    information are of the kept bearings, its ``z`` of all K at it. A robust loss bounds an
+    outlier's pull but does not remove it: with 30 % of the bearings wrong, the maximum
+    likelihood of all of them can sit where the kept ones' chi^2 is far from its minimum
+    (the entry test's range profile then "rose" by a negative amount). ``gate`` 0: no gate,
+    keep all. Raises ObservabilityError with fewer than two bearings.
+    """
+    u = np.asarray(positions, dtype=float).reshape(-1, 2)
+    m = np.asarray(azimuths, dtype=float).reshape(-1)
+    sig = np.broadcast_to(np.asarray(sigmas, dtype=float), m.shape).copy()
+    sol = solve_source(u, m, sig, loss, k, extra=extra, refine=refine)
+    keep = np.ones(len(m), dtype=bool)
+    if not gate > 0:
+        return sol, keep
+    z_all = sol.z
+    for _ in range(GATE_ROUNDS):
+        new = np.abs(z_all) <= gate
+        if np.array_equal(new, keep) or new.sum() < 2:
+            break
+        keep = new
+        sol = solve_source(u[keep], m[keep], sig[keep], loss, k, extra=(sol.source,), refine=refine)
+        d = sol.source - u
+        z_all = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - m) / sig
+    return SourceSolution(sol.source, sol.chi2, sol.info, z_all, sol.hypotheses), keep
+
+
 def range_profile(positions, azimuths, sigmas, origin, source, factors, loss: str = "none",
                   k: float = 3.0, directions: int = 241) -> np.ndarray:
     """Profile chi^2 of the range: for each ``f`` in ``factors``, the least chi^2 over

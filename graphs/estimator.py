@@ -228,6 +228,10 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         self.restarts = 0
         #: smoother rebuilds at a re-solved source (the incremental solution was stuck)
         self.resolves = 0
+        #: bearings in the graph refused later, at a converged estimate (``_regate``): log
+        #: indices, kept out of the graph across restarts; ``regates`` restarts it caused
+        self._regated: set[int] = set()
+        self.regates = 0
         self._entry_try: tuple | None = None      # (bearings, estimate, cov, reason, bounded) of the last entry test
         self._entry_mark = 0                      # bearings at the last entry test
         self._range_floor: tuple | None = None    # the last entry test's range floor: its inputs, or (origin, rho_low)
@@ -421,11 +425,10 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
                 log.warning("the gate refused %d of the last %d bearings: restarting from the records",
                             sum(self._gate_recent), len(self._gate_recent))
                 self.restarts += 1
-                self._rollback()
-                entry = self._entry_test()
-                reason = entry[2]
-                if reason == "":
-                    self._commit(True, entry[0], entry[3])
+                reason = self._restart()
+            if self._entered and self._regate():
+                self.regates += 1
+                reason = self._restart()
             if self._entered:
                 self._check_stuck()
         except EstimationError as exc:

@@ -18,7 +18,7 @@ import numpy as np
 
 from robustloc.errors import ObservabilityError
 from robustloc.graphs.archive import BearingArchive
-from robustloc.graphs.batch import range_profile, solve_source, source_chi2
+from robustloc.graphs.batch import range_profile, solve_source, solve_source_gated, source_chi2
 from robustloc.graphs.factors import odometry_factor
 from robustloc.graphs.keys import SOURCE_KEY, pose_key
 from robustloc.graphs.models import azimuth_gradient, wrap_angle
@@ -118,6 +118,57 @@ class GraphEstimatorRecovery:
             var += float(g @ self._source_cov @ g)
         return abs(e) > self.config.outlier_gate * math.sqrt(var)
 
+    def _regate(self) -> bool:
+        """Gate the graph's bearings again at the current estimate, at the cadence of the
+        re-solve check (the bearings in the graph grown by ``resolve_growth``; amortised
+        O(1) a bearing). A bearing let in while the estimate was uncertain (its predicted
+        spread then wide) but whose residual now exceeds ``outlier_gate`` times its
+        predicted std at the current estimate (its sigma, the heading's for a body-frame
+        one, and ``h P h^T`` with P the joint covariance of its vehicle's latest committed
+        pose and the source: the loosest of its vehicle's poses, so the test errs on
+        keeping) is an outlier after all: it joins ``_regated`` (kept out of the graph from
+        then on, across restarts; still in ``bearings``) and True is returned, for the
+        caller to restart from the records without it. This is the batch reference's
+        gate at its optimum, applied online once the estimate has converged."""
+        c = self.config
+        if c.outlier_gate <= 0 or self._source is None:
+            return False
+        n = self.archived_bearings + self.window_bearings
+        if n - self._check_mark < max(1.0, c.resolve_growth * self._check_mark):
+            return False
+        u, m = self.bearing_arrays()
+        rows = self.bearings.array
+        d = self._source - u
+        rho2 = np.maximum(np.sum(d * d, axis=1), 1e-300)
+        e = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - m)
+        heading_var = np.where(rows[:, 1] == 0, c.start_heading_std**2, c.odometry_heading_std**2)
+        var = rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, heading_var, 0.0)
+        g = np.stack([-d[:, 1], d[:, 0]], axis=1) / rho2[:, None]
+        h = np.concatenate([-g, g], axis=1)
+        vehicles = rows[:, 0].astype(np.int64)
+        for v in np.unique(vehicles):
+            got = self._committed_joint(int(v))
+            sel = vehicles == v
+            p = got[1] if got is not None else np.pad(self._source_cov, ((2, 0), (2, 0)))
+            var[sel] += np.einsum("ij,jk,ik->i", h[sel], p, h[sel])
+        bad = np.abs(e) > c.outlier_gate * np.sqrt(var)
+        new = [int(i) for i in np.flatnonzero(bad) if int(i) not in self._outlier_set and int(i) not in self._regated]
+        if not new:
+            return False
+        log.info("%d bearings in the graph fail the gate at the converged estimate: restarting without them",
+                 len(new))
+        self._regated.update(new)
+        return True
+
+    def _restart(self) -> str:
+        """Restart from the records (:meth:`_rollback`) and re-enter the source at once when
+        the entry test passes; the entry test's reason ("" when it entered)."""
+        self._rollback()
+        entry = self._entry_test()
+        if entry[2] == "":
+            self._commit(True, entry[0], entry[3])
+        return entry[2]
+
     def _count_outlier(self, index: int) -> None:
         if index in self._outlier_set:    # re-gated after a rollback: counted once
             return
@@ -151,15 +202,19 @@ class GraphEstimatorRecovery:
         # a body-frame bearing's heading variance (records.measured_heading's): the start prior's on pose 0
         heading_var = np.where(rows[:, 1] == 0, c.start_heading_std**2, c.odometry_heading_std**2)
         sig = np.sqrt(rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, heading_var, 0.0))
+        # bearings refused at a converged estimate (_regate) stay out
+        idx = np.setdiff1d(np.arange(n), np.fromiter(self._regated, dtype=np.int64), assume_unique=True)
         try:
             starts = tuple(p for p in (x, self._entry_try[1] if self._entry_try else None) if p is not None)
-            sol = solve_source(u, m, sig, c.robust_loss, c.robust_k, extra=starts, refine=2)
+            sol, kept = solve_source_gated(u[idx], m[idx], sig[idx], c.robust_loss, c.robust_k, c.outlier_gate,
+                                           extra=starts, refine=2)
+            keep = np.zeros(n, dtype=bool)
+            keep[idx[kept]] = True
         except ObservabilityError as exc:
             self._entry_try = (n, x, cov, str(exc), False)
             self._range_floor = None
             return x, cov, str(exc), ()
-        gated = np.abs(sol.z) > c.outlier_gate if c.outlier_gate > 0 else np.zeros(n, dtype=bool)
-        keep = ~gated
+        gated = ~keep
         d = sol.source - u[keep]
         ahead = np.sum(d * np.stack([np.cos(m[keep]), np.sin(m[keep])], axis=1), axis=1) > 0
         try:

@@ -12,7 +12,7 @@ import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDerivative22
 
 from robustloc.graphs.batch import (batch_optimum, dead_reckoning, marginal_at, range_profile, solve_source,
-                                    source_chi2)
+                                    solve_source_gated, source_chi2)
 from robustloc.graphs.estimator import EstimatorConfig, PseudoLinearEstimator
 from robustloc.graphs.factors import (ROBUST_LOSSES, azimuth_error, azimuth_factor, bearing_noise,
                                       body_bearing_factor, robust_loss, robust_weight)
@@ -199,3 +199,46 @@ def test_range_profile_and_chi2_are_consistent():
     prof = range_profile(u, m, SIGMA, u[-1], sol.source, (1.0, 1.5, 1 / 1.5))
     assert abs(prof[0] - sol.chi2) < 1e-3 * max(sol.chi2, 1.0)    # at the optimum's own range
     assert prof[1] > sol.chi2 and prof[2] > sol.chi2
+
+
+def _outlier_circle(seed, rate=0.3, n=60, arc=2.0):
+    """``n`` positions on an arc of ``arc`` rad of radius 0.5 through the origin, bearings to
+    (0, 1) with ``rate`` of them uniform on the circle; returns (u, m, inlier mask, source)."""
+    rng = np.random.default_rng(seed)
+    src = np.array([0.0, 1.0])
+    t = np.linspace(0.0, arc, n)
+    u = 0.5 * np.stack([np.sin(t), 1.0 - np.cos(t)], axis=1) + rng.normal(0, 1e-3, (n, 2))
+    m = np.arctan2(src[1] - u[:, 1], src[0] - u[:, 0]) + rng.normal(0.0, SIGMA, n)
+    bad = rng.random(n) < rate
+    m[bad] = rng.uniform(-math.pi, math.pi, int(bad.sum()))
+    return u, m, ~bad, src
+
+
+def test_gated_source_solve_is_the_optimum_of_the_bearings_it_keeps():
+    """With 30 % of the bearings uniformly wrong, the gate at the solve's own optimum: the
+    kept bearings' chi^2 at the gated solution is at most theirs at the one-shot robust
+    solution (it is their optimum, re-solved), its ``z`` is of every bearing at it. Over 30
+    draws the gated error is the lower (Wilcoxon signed-rank on the log error ratios,
+    p < 0.01; measured: lower in 24 of 30, median error 0.045 against 0.099), and without
+    outliers or with the gate off it is the one-shot solve itself."""
+    from robustloc.sim.stats import wilcoxon_signed_rank
+
+    logr = []
+    for seed in range(30):
+        u, m, _inl, src = _outlier_circle(seed)
+        one = solve_source(u, m, SIGMA, "huber", 3.0)
+        sol, keep = solve_source_gated(u, m, SIGMA, "huber", 3.0, gate=5.0)
+        assert keep.sum() >= 2 and sol.z.shape == m.shape
+        kept = (u[keep], m[keep], np.full(int(keep.sum()), SIGMA))
+        assert source_chi2(sol.source, *kept, "huber", 3.0) <= source_chi2(one.source, *kept, "huber", 3.0) + 1e-9
+        assert abs(sol.chi2 - float(source_chi2(sol.source, *kept, "huber", 3.0))) < 1e-9
+        d = sol.source - u
+        assert np.allclose(sol.z, wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - m) / SIGMA)
+        logr.append(math.log(np.linalg.norm(sol.source - src) / np.linalg.norm(one.source - src)))
+    test = wilcoxon_signed_rank(logr)
+    assert np.median(logr) < 0 and test["p"] < 0.01, (np.median(logr), test)
+    u, m, _inl, _src = _outlier_circle(1, rate=0.0)
+    one = solve_source(u, m, SIGMA, "huber", 3.0)
+    for gate in (0.0, 5.0):
+        sol, keep = solve_source_gated(u, m, SIGMA, "huber", 3.0, gate=gate)
+        assert keep.all() and np.array_equal(sol.source, one.source)

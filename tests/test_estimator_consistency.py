@@ -123,6 +123,32 @@ def test_injected_outlier_is_counted_kept_and_does_not_drag(at):
     assert abs(wrap_angle(est.bearings[idx].azimuth - est.bearings[idx - 1].azimuth)) > math.radians(90)
 
 
+def test_a_bearing_let_in_while_the_estimate_was_uncertain_is_refused_once_it_has_converged(monkeypatch):
+    """A bearing 31.5 deg off (5.5 sigma) one step after the source entered is within its
+    predicted spread then (the source still uncertain), so the online gate lets it in; at
+    the converged estimate it fails the gate (``_regate``), and the estimator restarts from
+    its records without it: the final estimate is the clean run's, and the bearing is the
+    one counted. Without the re-gate it stays in the graph and the estimate is 0.28 sigma
+    away (measured)."""
+    clean = drive(E.GraphEstimator(), 120, seed=3)
+    first = next(i for i, s in enumerate(clean) if s.observable)
+    inject = (first + 1, math.radians(31.5))
+    est = E.GraphEstimator()
+    dirty = drive(est, 120, seed=3, inject=inject)
+    assert est.regates == 1 and est.outliers == 1
+    idx = est.outlier_indices[0]
+    assert abs(wrap_angle(est.bearings[idx].azimuth - est.bearings[idx - 1].azimuth)) > math.radians(25)
+    sig = math.sqrt(np.linalg.eigvalsh(clean[-1].source_cov)[-1])
+    # the restart relinearises elsewhere than the clean run: measured 6e-6 sigma, 5e-5 relative
+    assert np.linalg.norm(dirty[-1].source - clean[-1].source) < 1e-3 * sig
+    assert np.allclose(dirty[-1].source_cov, clean[-1].source_cov, rtol=1e-3)
+    assert all(s.observable for s in dirty[first:])          # the restart re-entered at once
+    monkeypatch.setattr(E.GraphEstimator, "_regate", lambda self: False)
+    kept = E.GraphEstimator()
+    stale = drive(kept, 120, seed=3, inject=inject)
+    assert kept.outliers == 0 and np.linalg.norm(stale[-1].source - clean[-1].source) > 0.1 * sig
+
+
 def test_outlier_handling_is_deterministic():
     """Same input, same bits: the service replays journals."""
     a, b = E.GraphEstimator(), E.GraphEstimator()
@@ -394,3 +420,31 @@ def test_before_entry_the_range_floor_is_nearer_the_truth_than_the_short_pseudo_
     # once entered there is no floor
     entered = _estimator_after(grid.CASES["paper"], 0)
     assert entered.update().observable and entered.range_floor(entered.pose(1)[:2]) is None
+
+
+def test_with_30_percent_outliers_the_source_enters_gated_at_its_own_optimum(monkeypatch):
+    """30 % of the bearings uniformly wrong (identification-d, paper geometry): the entry
+    test gates the source-only maximum likelihood at its own optimum and re-solves on the
+    bearings it keeps (``batch.solve_source_gated``). Gated once at the one-shot robust
+    solution, 4 of 24 comparison runs never entered (runs 10 and 14 among the 8 here): the
+    kept bearings' chi^2 there was far above their own minimum, so the range profile
+    "rose" by -33 to +1. Over these 8 runs every source enters and ends within 0.5 of the
+    initial range of the truth (not divergent) and within 0.06 of it of the batch optimum
+    on the same records."""
+    from robustloc.sim import compare_run
+    from robustloc.sim.scenarios import load_scenario
+
+    made = []
+    real = compare_run.make_estimator
+    monkeypatch.setattr(compare_run, "make_estimator", lambda kind, cfg: made.append(real(kind, cfg)) or made[-1])
+    scn = load_scenario(str(Path(__file__).resolve().parents[1] / "examples/scenarios/off-paper/outliers-30.toml"))
+    rho0 = float(np.hypot(*(scn.source_array - scn.starts[0])))
+    for run in range(10, 18):
+        made.clear()
+        compare_run.simulate_run(compare_run.RunSpec(scn, "identification-d", "graph", run, 0, scn.steps))
+        snap = made[0].update()
+        assert snap.observable, (run, snap.reason)
+        err = float(np.linalg.norm(snap.source - scn.source_array))
+        b = batch_optimum(made[0])
+        assert err < 0.5 * rho0, (run, err)
+        assert np.linalg.norm(snap.source - b.source) < 0.06 * rho0, (run, snap.source, b.source)
