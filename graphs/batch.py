@@ -174,7 +174,7 @@ GATE_ROUNDS = 3
 
 
 def solve_source_gated(positions, azimuths, sigmas, loss: str = "none", k: float = 3.0, gate: float = 0.0,
-                       extra=(), refine: int = 4) -> tuple[SourceSolution, np.ndarray]:
+                       extra=(), refine: int = 4, position_cov=None) -> tuple[SourceSolution, np.ndarray]:
     """:func:`solve_source` with the outlier gate at its own optimum: (solution, keep).
 
     Bearings whose whitened residual at the solution exceeds ``gate`` are left out and the
@@ -184,7 +184,11 @@ def solve_source_gated(positions, azimuths, sigmas, loss: str = "none", k: float
     outlier's pull but does not remove it: with 30 % of the bearings wrong, the maximum
     likelihood of all of them can sit where the kept ones' chi^2 is far from its minimum
     (the entry test's range profile then "rose" by a negative amount). ``gate`` 0: no gate,
-    keep all. Raises ObservabilityError with fewer than two bearings.
+    keep all. ``position_cov`` (K, 2, 2): the positions' own covariance (dead reckoning's),
+    added to the gate's variance through the bearing's gradient (``sigma^2 + g S g^T``) and
+    not to the fit's weights: with bearings far more precise than the positions they were
+    taken from, sigma alone would gate every bearing but the nearest few. Raises
+    ObservabilityError with fewer than two bearings.
     """
     u = np.asarray(positions, dtype=float).reshape(-1, 2)
     m = np.asarray(azimuths, dtype=float).reshape(-1)
@@ -193,9 +197,17 @@ def solve_source_gated(positions, azimuths, sigmas, loss: str = "none", k: float
     keep = np.ones(len(m), dtype=bool)
     if not gate > 0:
         return sol, keep
+
+    def gate_z(src: np.ndarray, z: np.ndarray) -> np.ndarray:
+        if position_cov is None:
+            return z
+        d = src - u
+        g = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.maximum(np.sum(d * d, axis=1), 1e-300)[:, None]
+        return z * sig / np.sqrt(sig * sig + np.einsum("ki,kij,kj->k", g, position_cov, g))
+
     z_all = sol.z
     for _ in range(GATE_ROUNDS):
-        new = np.abs(z_all) <= gate
+        new = np.abs(gate_z(sol.source, z_all)) <= gate
         if np.array_equal(new, keep) or new.sum() < 2:
             break
         keep = new

@@ -204,10 +204,16 @@ class GraphEstimatorRecovery:
         sig = np.sqrt(rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, heading_var, 0.0))
         # bearings refused at a converged estimate (_regate) stay out
         idx = np.setdiff1d(np.arange(n), np.fromiter(self._regated, dtype=np.int64), assume_unique=True)
+        # the gate's position term: each bearing's pose's dead-reckoning covariance
+        pcov = np.empty((n, 2, 2))
+        vehicles = rows[:, 0].astype(np.int64)
+        for v in np.unique(vehicles):
+            sel = vehicles == v
+            pcov[sel] = self._walks[int(v)].cum.array[rows[sel, 1].astype(np.int64)].reshape(-1, 2, 2)
         try:
             starts = tuple(p for p in (x, self._entry_try[1] if self._entry_try else None) if p is not None)
             sol, kept = solve_source_gated(u[idx], m[idx], sig[idx], c.robust_loss, c.robust_k, c.outlier_gate,
-                                           extra=starts, refine=2)
+                                           extra=starts, refine=2, position_cov=pcov[idx])
             keep = np.zeros(n, dtype=bool)
             keep[idx[kept]] = True
         except ObservabilityError as exc:

@@ -106,6 +106,13 @@ class EstimatorConfig:
         return self.heading_std if self.heading_std is not None else max(self.motion.heading_std, 1e-6)
 
 
+#: least bearing std the estimators model (rad; 0.2 arcsec, below any goniometer): a
+#: bearing claimed more precise is taken at this std. At 1e-8 rad its information (1e16 /
+#: rad^2) next to the odometry's std floor (factors.ODOMETRY_STD_FLOOR) left iSAM2's
+#: Cholesky indeterminate ("Indeterminate linear system")
+BEARING_STD_FLOOR = 1e-6
+
+
 @dataclass(frozen=True, slots=True)
 class BearingRecord:
     """One accepted bearing: ``azimuth`` in its ``frame``; ``world_azimuth`` at acceptance."""
@@ -304,6 +311,7 @@ class EstimatorBase:
         s = self.config.bearing_std if sigma is None else float(sigma)
         if not (math.isfinite(s) and 0.0 < s < math.pi):
             raise InputError(f"bearing sigma must be in (0, pi) rad, got {sigma!r}")
+        s = max(s, BEARING_STD_FLOOR)
         k = tr.last if pose_index is None else pose_index
         if not isinstance(k, int) or not 0 <= k <= tr.last:
             raise InputError(f"pose index {pose_index!r} out of range for vehicle {vehicle} (0..{tr.last})")

@@ -448,3 +448,25 @@ def test_with_30_percent_outliers_the_source_enters_gated_at_its_own_optimum(mon
         b = batch_optimum(made[0])
         assert err < 0.5 * rho0, (run, err)
         assert np.linalg.norm(snap.source - b.source) < 0.06 * rho0, (run, snap.source, b.source)
+
+
+@pytest.mark.parametrize("scale", [1e-5, 1e-7])
+def test_bearings_far_more_precise_than_the_odometry_enter_the_source_early(scale):
+    """Bearings 1e-5 and 1e-7 x the paper's std (1e-4 and 1e-6 deg; the odometry the
+    paper's): the entry gate adds each bearing's dead-reckoning position error (``g S g^T``)
+    to its sigma, so bearings that agree up to where they were taken from are not gated
+    (with sigma alone every bearing but the nearest few failed it: entry at step 32, and
+    never at 1e-6 deg); a std below ``BEARING_STD_FLOOR`` is modelled at it (at 1e-8 rad
+    iSAM2's Cholesky was indeterminate). In 4 comparison runs the source enters by step
+    10 and every later update is finite and observable."""
+    from robustloc.sim import compare_run
+    from robustloc.sim.scenarios import Case
+
+    scn = Case("precise", noise_scale=scale).scenario
+    io = compare_run.COLUMNS.index("observable")
+    ie = compare_run.COLUMNS.index("error")
+    for run in range(4):
+        rows = compare_run.simulate_run(compare_run.RunSpec(scn, "identification-d", "graph", run, 0, 40)).rows
+        first = next((k for k, row in enumerate(rows) if row[io]), None)
+        assert first is not None and first < 10, (run, first)
+        assert all(row[io] and math.isfinite(row[ie]) for row in rows[first:]), run
