@@ -8,6 +8,7 @@ tried (one plan with it), journaled, then applied, or journaled as refused; a mi
 from __future__ import annotations
 
 import json
+import math
 import time
 from typing import Any
 
@@ -46,6 +47,7 @@ REPLY_SCHEMAS = {
                        "vehicles_lost": {"type": "array", "items": {"type": "integer"}},
                        "vehicles_rebooted": {"type": "array", "items": {"type": "integer"}},
                        "vehicles_not_ready": {"type": "array", "items": {"type": "integer"}},
+                       "input_behind": {"type": "boolean"},
                        "uptime_s": {"type": "number"}, "last_update_age_s": {"type": ["number", "null"]}},
     },
     "config": {
@@ -219,9 +221,12 @@ class ServiceApi:
         not_ready = [v for v, vs in self.vehicles.items() if self.mission == Mission.RUNNING
                      and vs.link == Link.CONFIGURING and vs.control == Control.SERVICE
                      and vs.configure_commands >= NOT_READY_COMMANDS]
-        status = "ok" if worker_alive and not lost and not rebooted and not not_ready else "degraded"
+        # behind on its input: its queue full, inputs held upstream, no command started until caught up
+        behind = self.behind_until() == math.inf
+        status = "ok" if worker_alive and not lost and not rebooted and not not_ready and not behind else "degraded"
         return {"status": status, "worker_alive": worker_alive, "mission": self.mission,
                 "vehicles_lost": lost, "vehicles_rebooted": rebooted, "vehicles_not_ready": not_ready,
+                "input_behind": behind,
                 "vehicles_paused_by_operator": [v for v, vs in self.vehicles.items() if vs.control == Control.OPERATOR],
                 "paused_by_operator": self.counters.get("vehicle.paused_by_operator", 0), "uptime_s": round(now - self.started_wall, 3),
                 "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),

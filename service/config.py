@@ -91,6 +91,7 @@ class ServiceConfig:
     bearing_timeout: float = 5.0            # s wall waiting for the bearing after arrival
     heartbeat_timeout: float = 3.0          # s without vehicle heartbeat -> stop commanding
     command_retry: float = 1.0              # s between GUIDED/arm retries
+    backlog_grace: float = 10.0             # s of its own push-back on input not held against a vehicle's link
     reorder_window: float = 1.0             # s: older bearings within it are inserted in order
     sigma_floor: float = -1.0               # rad: least bearing std used; -1 = the scenario's; 0 = trust the sensor
     journal: str = "robustloc-journal.db"   # SQLite journal (WAL, synchronous=FULL)
@@ -222,7 +223,7 @@ def _validate(c: ServiceConfig) -> None:
             raise ConfigError(f"{name} must be in 0..{MAX_COUNT}, got {getattr(c, name)}")
     if not math.isfinite(c.sigma_floor) or not (c.sigma_floor == -1.0 or 0.0 <= c.sigma_floor < math.pi):
         raise ConfigError(f"sigma_floor must be -1 (the scenario's bearing std) or in [0, pi) rad, got {c.sigma_floor}")
-    nonneg = ("step", "covariance_budget", "arrival_tolerance", "reorder_window")
+    nonneg = ("step", "covariance_budget", "arrival_tolerance", "reorder_window", "backlog_grace")
     positive = ("arrival_timeout", "bearing_timeout", "heartbeat_timeout", "command_retry")
     for name in nonneg + positive:
         v = getattr(c, name)

@@ -120,6 +120,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         #: vehicle -> when (clock s) its autopilot's heartbeat last arrived, set by the transport
         #: (service.daemon) before the heartbeat queues: the link's liveness, whatever the backlog
         self.heard: dict[int, float] = {}
+        #: the transport's push-back: () -> math.inf while the service is behind on its input,
+        #: else the clock s it last caught up (-inf: never behind); set by service.daemon
+        self.behind_until = lambda: -math.inf
+        self.input_behind = False   # read at each tick: no new command to any vehicle while True
         self.bearing_keys = PayloadKeys(config.bearing_key, config.vehicles) if config.bearing_key else None
         self._restore()
         if self.mission == Mission.IDLE and config.autostart:
@@ -178,6 +182,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         step, ready, mission running) and the telemetry sample each plans from: journaled
         with the update, they make the plans a function of the journal (:meth:`_replan`)."""
         if self.mission != Mission.RUNNING:
+            return {}
+        if self.input_behind:   # no plan while behind (:meth:`_can_plan`)
             return {}
         return {str(vs.vehicle): list(vs.telemetry[-1]) for vs in self.vehicles.values()
                 if vs.phase in (Phase.IDLE, Phase.COMPLETING) and vs.link == Link.READY and vs.telemetry
@@ -275,8 +281,14 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
 
     def _can_plan(self, vs: VehicleState, now: float) -> bool:
         return (vs.phase == Phase.IDLE and vs.link == Link.READY and vs.control == Control.SERVICE
-                and self.mission == Mission.RUNNING and bool(vs.telemetry)
+                and self.mission == Mission.RUNNING and bool(vs.telemetry) and not self.input_behind
                 and self._looked(vs, now))
+
+    def _waited(self, since: float, now: float) -> float:
+        """Clock s waited for a vehicle's input since ``since``, not counting the time the
+        service was behind on its input after it (:attr:`behind_until`: that input may be
+        held upstream by its own push-back), at most ``backlog_grace`` s of it."""
+        return now - max(since, min(self.behind_until(), since + self.config.backlog_grace))
 
     def _looked(self, vs: VehicleState, now: float, staged: bool = False) -> bool:
         """The vehicle's first look before its first move: the estimator has a bearing of
@@ -375,14 +387,21 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
 
     def tick(self, now: float) -> None:
         """Periodic work: heartbeat loss, command retries, arrival and bearing timeouts, the
-        vehicles' EKF origins, the coalesced diagnostics."""
+        vehicles' EKF origins, the coalesced diagnostics.
+
+        While the service is behind on its input (its queue full: the transport holds
+        inputs upstream, a vehicle's heartbeat, acks and an operator's mode change among
+        them) it starts no command (no plan, re-send or GUIDED/arm retry) until it has
+        caught up, and the silence of a vehicle is counted only from its catch-up, at most
+        ``backlog_grace`` s later than the vehicle's last heartbeat (:meth:`_waited`)."""
+        self.input_behind = self.behind_until() == math.inf
         self.ask_origins(now)
         if self._suppressed:
             self.publish_suppressed()
         for vs in self.vehicles.values():
             heard = None if vs.hb_wall is None else max(vs.hb_wall, self.heard.get(vs.vehicle, -math.inf))
             if heard is not None and vs.link not in (Link.LOST, Link.REBOOTED) and \
-                    now - heard > self.config.heartbeat_timeout:
+                    self._waited(heard, now) > self.config.heartbeat_timeout:
                 vs.link, vs.configure_commands = Link.LOST, 0
                 self.counters["vehicle.heartbeat_lost"] += 1
                 self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - heard:.1f} s: "
@@ -390,9 +409,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             if vs.link == Link.CONFIGURING:
                 self._configure(vs, now)
             self._release_held(vs, now)
-            if vs.link != Link.READY or self.mission != Mission.RUNNING:
+            if vs.link != Link.READY or self.mission != Mission.RUNNING or self.input_behind:
                 continue
-            if vs.phase == Phase.MOVING and vs.telemetry and now - vs.target_wall > self.config.arrival_timeout:
+            if vs.phase == Phase.MOVING and vs.telemetry and \
+                    self._waited(vs.target_wall, now) > self.config.arrival_timeout:
                 if vs.resends < self.config.max_resends:
                     vs.resends += 1
                     self._send_target(vs, now, resend=True)
@@ -401,7 +421,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                                            f"{vs.resends} re-sends: re-planning")
                     vs.phase, vs.target = Phase.IDLE, None
                     self._plan_and_send(vs, now)
-            elif vs.phase == Phase.AWAITING_BEARING and now - vs.arrival_wall > self.config.bearing_timeout:
+            elif vs.phase == Phase.AWAITING_BEARING and \
+                    self._waited(vs.arrival_wall, now) > self.config.bearing_timeout:
                 self.reject("mission", f"vehicle {vs.vehicle}: no bearing {self.config.bearing_timeout} s after "
                                        "arrival: re-planning")
                 vs.phase, vs.target = Phase.IDLE, None

@@ -61,7 +61,7 @@ log = logging.getLogger(__name__)
 WORKER_TICK = 0.05       # s between periodic checks
 WATCHDOG = 2.0           # s: heartbeat stops if the worker has not looped for this long
 MAX_QUEUE = 4096         # inputs waiting for the worker: 0.25 s of a full-rate burst (bounded memory; beyond it Zenoh pushes back)
-ENQUEUE_BLOCK = 2.0      # s a callback may wait for room before a sample is dropped
+ENQUEUE_POLL = 0.1       # s between a waiting callback's checks that the worker still drains (else it drops)
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
 #: what the service publishes; each key also answers a get with its latest sample(s)
@@ -156,6 +156,13 @@ class Service:
         self._latest: dict[str, dict[int, bytes]] = {}
         #: vehicle -> monotonic s its autopilot's heartbeat last arrived (written by the link's callback)
         self._heard: dict[int, float] = {}
+        # push-back on the input (see _enqueue, behind_until): callbacks waiting for room now,
+        # the first wait since the worker last found its queue empty, the last catch-up after one
+        self._push_lock = threading.Lock()
+        self._waiting = 0
+        self._behind_since: float | None = None
+        self._caught_up = -math.inf
+        self.pushed_back = 0      # samples that waited for room in the queue (none lost)
         #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
         self.listeners: list[Any] = []
 
@@ -186,6 +193,7 @@ class Service:
                 self._declare_published(topic)
             self.core = ServiceCore(self.config, self.journal, _ZenohOutputs(self))
             self.core.heard = self._heard
+            self.core.behind_until = self.behind_until
             self.core.counter_sources.append(self._link_counters)
             # history + recovery: bearings the vehicles published while this service was down
             # (or a link was cut) are fetched from their publishers' caches; the core skips
@@ -398,14 +406,50 @@ class Service:
 
     # -- callbacks (enqueue only) ----------------------------------------------------------
     def _enqueue(self, item: tuple) -> None:
-        """Hand an input to the worker. When the queue is full this blocks (up to
-        ENQUEUE_BLOCK s): Zenoh then pushes back on a publisher declared with
-        CongestionControl.BLOCK instead of anything being dropped; only past that the
-        sample is dropped and counted."""
+        """Hand an input to the worker. When the queue is full this blocks until there is
+        room: Zenoh then pushes back on a publisher declared with CongestionControl.BLOCK
+        (and holds whatever else that link carries behind it) instead of anything being
+        dropped. It waits as long as the worker drains; only a sample that comes while the
+        service stops, or after its worker died, is dropped (counted in ``dropped``). The
+        service is *behind* from the first such wait until its worker next finds the queue
+        empty (:meth:`behind_until`)."""
         try:
-            self._queue.put(item, timeout=ENQUEUE_BLOCK)
+            self._queue.put_nowait(item)
+            return
         except queue.Full:
-            self.dropped += 1
+            pass
+        with self._push_lock:
+            self._waiting += 1
+            self.pushed_back += 1
+            if self._behind_since is None:
+                self._behind_since = time.monotonic()
+        try:
+            while True:
+                try:
+                    self._queue.put(item, timeout=ENQUEUE_POLL)
+                    return
+                except queue.Full:
+                    if self._stop.is_set() or not self.worker_alive():
+                        self.dropped += 1
+                        return
+        finally:
+            with self._push_lock:
+                self._waiting -= 1
+
+    def behind_until(self) -> float:
+        """math.inf while the service is behind on its input (a callback waited for room
+        in the queue since the worker last found it empty: inputs may be waiting upstream,
+        a vehicle's heartbeat among them), else the monotonic s it last caught up after
+        being behind (-inf if it never was)."""
+        return math.inf if self._behind_since is not None else self._caught_up
+
+    def _caught_up_now(self) -> None:
+        """The worker found its queue empty: no longer behind, unless a callback waits."""
+        if self._behind_since is None:
+            return
+        with self._push_lock:
+            if self._waiting == 0 and self._queue.empty():
+                self._behind_since, self._caught_up = None, time.monotonic()
 
     def _on_mavlink(self, vehicle: int, msg: Any) -> None:
         """A message of ``vehicle``'s link: its autopilot's heartbeat is noted as heard now,
@@ -452,16 +496,20 @@ class Service:
                     item = self._queue.get(timeout=WORKER_TICK)
                 except queue.Empty:
                     item = None
+                    self._caught_up_now()
                     # quiet for a tick: write the deferred plans now rather than with the next step
                     core.journal.flush_deferred()
                 now = time.monotonic()
                 if item is not None:
                     self._handle(core, item, now)
-                    # drain what is already there before the periodic work
-                    for _ in range(256):
+                    # drain what is already there before the periodic work: a backlog goes
+                    # into one estimator update (the update's cost is mostly per update, not
+                    # per bearing), at most a queue's worth so the clock's work still runs
+                    for _ in range(MAX_QUEUE):
                         try:
                             item = self._queue.get_nowait()
                         except queue.Empty:
+                            self._caught_up_now()
                             break
                         self._handle(core, item, time.monotonic())
                 core.tick(time.monotonic())
@@ -515,6 +563,8 @@ class Service:
                     out[f"link.{v}.{name}"] = n
         if self.dropped:
             out["queue.dropped"] = self.dropped
+        if self.pushed_back:
+            out["queue.pushed_back"] = self.pushed_back
         return out
 
     def _refresh_snapshots(self) -> None:
@@ -523,6 +573,7 @@ class Service:
             return
         state = core.state()
         state["dropped"] = self.dropped
+        state["behind"] = self._behind_since is not None
         state["links"] = {v: link.stats for v, link in self.links.items()}
         health = core.health(worker_alive=True)
         with self._snapshot_lock:

@@ -520,8 +520,8 @@ class VehicleControl:
     def _configure(self, vs: VehicleState, now: float) -> None:
         """Toward GUIDED and armed: observe, and command only a vehicle the service
         controls while the mission runs (a ground station's choice stands otherwise)."""
-        if not vs.clock_checked:
-            return   # until a telemetry sample in order (:meth:`handle_mavlink`)
+        if not vs.clock_checked or self.input_behind:
+            return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up
         if vs.mode == GUIDED and vs.armed and vs.control == Control.SERVICE:
             vs.link, vs.ready_wall, vs.commanded = Link.READY, now, True
             vs.configure_commands = 0
