@@ -391,11 +391,13 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
 
         While the service is behind on its input (its queue full: the transport holds
         inputs upstream, a vehicle's heartbeat, acks and an operator's mode change among
-        them) it starts no command (no plan, re-send or GUIDED/arm retry) until it has
-        caught up, and the silence of a vehicle is counted only from its catch-up, at most
-        ``backlog_grace`` s later than the vehicle's last heartbeat (:meth:`_waited`)."""
+        them) it sends a vehicle nothing but its heartbeat (no plan, re-send, GUIDED/arm
+        retry or request) until it has caught up, and a vehicle's silence is counted only
+        from the catch-up, at most ``backlog_grace`` s later than its last heartbeat
+        (:meth:`_waited`); the mission's end (``on_complete``) is sent at once."""
         self.input_behind = self.behind_until() == math.inf
-        self.ask_origins(now)
+        if not self.input_behind:   # its answer would only queue behind the backlog
+            self.ask_origins(now)
         if self._suppressed:
             self.publish_suppressed()
         for vs in self.vehicles.values():

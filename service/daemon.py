@@ -409,8 +409,9 @@ class Service:
         """Hand an input to the worker. When the queue is full this blocks until there is
         room: Zenoh then pushes back on a publisher declared with CongestionControl.BLOCK
         (and holds whatever else that link carries behind it) instead of anything being
-        dropped. It waits as long as the worker drains; only a sample that comes while the
-        service stops, or after its worker died, is dropped (counted in ``dropped``). The
+        dropped. It waits as long as the worker runs (a long update included); only a sample
+        that comes while the service stops, or after its worker ended, is dropped (counted
+        in ``dropped``). The
         service is *behind* from the first such wait until its worker next finds the queue
         empty (:meth:`behind_until`)."""
         try:
@@ -429,7 +430,7 @@ class Service:
                     self._queue.put(item, timeout=ENQUEUE_POLL)
                     return
                 except queue.Full:
-                    if self._stop.is_set() or not self.worker_alive():
+                    if self._stop.is_set() or self._alive < 0:   # stopping, or the worker has ended
                         self.dropped += 1
                         return
         finally:
@@ -573,6 +574,7 @@ class Service:
             return
         state = core.state()
         state["dropped"] = self.dropped
+        state["pushed_back"] = self.pushed_back
         state["behind"] = self._behind_since is not None
         state["links"] = {v: link.stats for v, link in self.links.items()}
         health = core.health(worker_alive=True)

@@ -311,7 +311,8 @@ def test_a_burst_of_bearings_does_not_lose_the_vehicles_heartbeat(tmp_path):
             assert wait_until(lambda: c["bearing.accepted"] - accepted >= 10_000, 60), c["bearing.accepted"] - accepted
             drained = time.monotonic() - t0
             assert c["vehicle.heartbeat_lost"] == 0, f"drained in {drained:.1f} s"
-            assert svc.dropped == 0 and svc.health()["status"] == "ok"
+            # degraded while it was behind on its input (no command started), ok once caught up
+            assert svc.dropped == 0 and wait_until(lambda: svc.health()["status"] == "ok", 10), svc.health()
             pub.undeclare()
             sensor.close()
     finally:

@@ -1,0 +1,227 @@
+"""A burst of bearings on the vehicle's own Zenoh session (one companion process for the
+MAVLink bridge and the camera): the service's full queue holds that whole link back, the
+vehicle's heartbeat with it. The vehicle must not be declared lost for the service's own
+push-back, nothing the transport delivered may be dropped, no command starts while the
+service is behind, and a vehicle that really goes silent during an endless flood is still
+declared lost within ``heartbeat_timeout + backlog_grace``
+(docs/reliability.md#a-burst-on-the-vehicles-own-link)."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from conftest import journal_event_count, open_zenoh_pair, query_json, wait_until, zenoh_config
+from robustloc.bridges import keys
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.bridges.messages import Bearing
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import MAX_QUEUE, Service
+from robustloc.service.journal import open_existing
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
+from test_faults_reboot import Rovers
+
+BURST = 12_000   # bearings: three queues' worth
+
+
+def burst_bearings(svc: Service, n: int, sensor: str = "burst") -> list[bytes]:
+    """``n`` bearings of the source from where vehicle 1 stands, at its newest telemetry
+    time, with the scenario's bounded-uniform noise (what a camera replaying a buffer
+    taken while standing would send)."""
+    vs = svc.core.vehicles[1]
+    x, y = vs.belief[:2]
+    src = PRESETS["paper-2016"].source
+    az = math.atan2(src[1] - y, src[0] - x)
+    noise = np.random.default_rng(7).uniform(-0.17, 0.17, n)
+    return [Bearing(vehicle=1, time=vs.telemetry_time, azimuth=az + float(e), frame="world", sigma=0.1,
+                    sensor=sensor, seq=1 + i).to_bytes() for i, e in enumerate(noise)]
+
+
+def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing(tmp_path):
+    """12 000 bearings put by a BLOCK publisher on the SITL's own session while the mission
+    runs: the heartbeat is held back behind them, yet the vehicle is not lost; every
+    bearing is accepted and journaled once, none dropped; the queue really pushed back;
+    no target went out while the service was behind; the mission goes on afterwards."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
+                           heartbeat_timeout=1.5)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=False), session=pair.b)
+    behind_targets: list[bool] = []
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 60), "the mission did not start"
+            link = svc.links[1]
+            send = link.send
+
+            def watched_send(msg):   # every frame the service sends: was it behind then?
+                if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                    behind_targets.append(svc.core.input_behind or svc.behind_until() == math.inf)
+                return send(msg)
+
+            link.send = watched_send
+            c = svc.core.counters
+            accepted, steps = c["bearing.accepted"], svc.core.vehicles[1].steps
+            payloads = burst_bearings(svc, BURST)
+            # the vehicle's own session: its MAVLink frames and the bearings share one link
+            pub = pair.b.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
+            saw_behind = threading.Event()
+            watching = threading.Event()
+
+            def watch() -> None:
+                while not watching.is_set():
+                    if svc.behind_until() == math.inf:
+                        saw_behind.set()
+                    watching.wait(0.002)
+
+            watcher = threading.Thread(target=watch, daemon=True)
+            watcher.start()
+            for p in payloads:
+                pub.put(p)
+            assert wait_until(lambda: c["bearing.accepted"] - accepted >= BURST, 120), c["bearing.accepted"] - accepted
+            watching.set()
+            watcher.join(5)
+            assert svc.pushed_back > 0 and saw_behind.is_set(), "the burst never filled the queue: nothing tested"
+            assert c["vehicle.heartbeat_lost"] == 0
+            assert svc.dropped == 0
+            assert not any(k.startswith("rejected.") for k in c), {k: v for k, v in c.items() if k.startswith("rejected.")}
+            # the mission goes on once caught up: health ok, new steps and targets
+            assert wait_until(lambda: svc.health()["status"] == "ok", 20), svc.health()
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= steps + 2, 60)
+            assert behind_targets and not any(behind_targets), "a target went out while the service was behind"
+            state = query_json(pair.a, keys.service_queryable("robustloc", "state"))
+            assert state["dropped"] == 0 and state["pushed_back"] == svc.pushed_back and state["behind"] is False
+            assert svc.core.diagnostics().counters["queue.pushed_back"] == svc.pushed_back
+            pub.undeclare()
+        with open_existing(str(tmp_path / "j.db")) as j:
+            burst = [ev for ev in j.events() if ev.kind == "bearing" and ev.payload.get("sensor") == "burst"]
+        assert sorted(ev.payload["seq"] for ev in burst) == list(range(1, BURST + 1))   # each once
+        assert journal_event_count(str(tmp_path / "j.db"), "bearing") >= BURST + steps
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_grace(tmp_path):
+    """Negative control: a vehicle (pymavlink codec over Zenoh) heartbeats, then stops, while
+    a sensor floods bearings faster than the service drains them, for as long as it takes.
+    The service stays behind, yet declares the vehicle lost at most heartbeat_timeout +
+    backlog_grace (+ one update) after the last heartbeat it heard, and not before
+    heartbeat_timeout."""
+    timeout, grace = 1.0, 2.0
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
+                           heartbeat_timeout=timeout, backlog_grace=grace)
+    vehicle = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
+    beating = threading.Event()
+    beating.set()
+    stop = threading.Event()
+
+    def autopilot() -> None:
+        t0 = time.monotonic()
+        while not stop.is_set():
+            if beating.is_set():
+                vehicle.send(vehicle.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
+            ms = int(1000 * (time.monotonic() - t0))
+            vehicle.send(vehicle.mav.local_position_ned_encode(ms, 0.0, 0.0, 0, 0, 0, 0))
+            stop.wait(0.2)
+
+    # the sensor waits as long as the service pushes back (Zenoh's default closes a link
+    # whose BLOCK put waited 5 s): the flood goes on however slow the drain
+    conf = zenoh_config(connect=(pair.endpoint,))
+    conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", "600000000")
+    sensor = zenoh.open(conf)
+    threads = [threading.Thread(target=autopilot, daemon=True)]
+    try:
+        with Service(config, session=pair.a) as svc:
+            threads[0].start()
+            assert wait_until(lambda: svc.core.vehicles[1].registered and svc.core.vehicles[1].link != "waiting", 20)
+            assert wait_until(lambda: list(sensor.info.peers_zid()), 10)
+            pub = sensor.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
+            payloads = burst_bearings(svc, 4096, sensor="flood")
+
+            def flood() -> None:   # new bearings (each one accepted and journaled) for as long as it takes
+                i = 0
+                while not stop.is_set():
+                    p = payloads[i % len(payloads)]
+                    pub.put(p if i < len(payloads) else p.replace(b'"seq":', f'"seq":{i}0'.encode(), 1))
+                    i += 1
+
+            threads.append(threading.Thread(target=flood, daemon=True))
+            threads[1].start()
+            assert wait_until(lambda: svc.behind_until() == math.inf, 30), "the flood never filled the queue"
+            assert wait_until(lambda: svc.pushed_back > 2 * MAX_QUEUE, 30)
+            c = svc.core.counters
+            assert c["vehicle.heartbeat_lost"] == 0
+            beating.clear()   # the vehicle goes silent (its telemetry goes on: no heartbeat is no link)
+            assert wait_until(lambda: c["vehicle.heartbeat_lost"] >= 1, 4 * (timeout + grace) + 30), "never declared lost"
+            declared = time.monotonic()
+            still_behind = svc.behind_until() == math.inf
+            heard = svc._heard[1]
+            assert timeout < declared - heard <= timeout + grace + 2.0, declared - heard
+            assert still_behind, "caught up before the verdict: the bound was not what was tested"
+            assert svc.dropped == 0
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(10)
+        sensor.close()
+        vehicle.close()
+        pair.b.close()
+        pair.a.close()
+
+
+def test_while_behind_no_command_starts_and_silence_counts_from_the_catch_up(tmp_path):
+    """In process, on a clock the test moves: behind on its input, the core plans nothing,
+    re-sends nothing, does not configure, and keeps a silent vehicle's link for
+    backlog_grace; caught up, the silence counts from then and the plan goes out."""
+    rig = Rovers(tmp_path, vehicles=(1,))
+    core = rig.core
+    caught_up = [math.inf]
+    core.behind_until = lambda: caught_up[0]
+    try:
+        for _ in range(3):
+            caught_up[0] = -math.inf
+            rig.step(1)
+        vs = core.vehicles[1]
+        assert vs.phase == "moving"
+        steps = vs.steps
+        caught_up[0] = math.inf   # behind from here
+        rig.t_ms[1] += 100
+        rig.pos[1] = vs.target
+        rig.position(1)   # at the target
+        assert vs.phase == "awaiting-bearing"
+        sent = len(rig.out.sent)
+        rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=rig.t_ms[1] / 1000, azimuth=math.atan2(1 - vs.target[1], -vs.target[0]),
+                                                   frame="world", sigma=0.1).to_bytes(), rig.now)
+        heard = rig.now
+        for _ in range(int((core.config.heartbeat_timeout + core.config.backlog_grace) / 0.5) - 1):
+            rig.now += 0.5
+            core.tick(rig.now)
+        assert vs.steps == steps + 1 and vs.phase == "idle"   # the bearing completed the step ...
+        assert len(rig.out.sent) == sent   # ... but nothing was planned nor sent while behind
+        assert vs.link == "ready"          # silent for timeout + grace - 0.5 s: not lost
+        rig.now += 1.0
+        core.tick(rig.now)
+        assert vs.link == "lost" and rig.now - heard > core.config.heartbeat_timeout + core.config.backlog_grace
+        # caught up: a fresh heartbeat, the plan goes out at the next tick
+        caught_up[0] = rig.now
+        rig.heartbeat(1)
+        rig.position(1)
+        core.tick(rig.now)
+        assert vs.link == "ready" and "SET_POSITION_TARGET_LOCAL_NED" in rig.sent_to(1)[sent:]
+        # a short backlog later: silence counts from the catch-up, not from the last heartbeat
+        heard = rig.now
+        caught_up[0] = heard + 2.0
+        rig.now = heard + 2.0 + core.config.heartbeat_timeout - 0.1
+        core.tick(rig.now)
+        assert vs.link == "ready"
+        rig.now += 0.2
+        core.tick(rig.now)
+        assert vs.link == "lost"
+    finally:
+        rig.journal.close()
