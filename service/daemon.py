@@ -61,6 +61,9 @@ log = logging.getLogger(__name__)
 WORKER_TICK = 0.05       # s between periodic checks
 WATCHDOG = 2.0           # s: heartbeat stops if the worker has not looped for this long
 MAX_QUEUE = 4096         # inputs waiting for the worker: 0.25 s of a full-rate burst (bounded memory; beyond it Zenoh pushes back)
+#: inputs the worker takes off the queue before the periodic work, so a backlog goes into
+#: one estimator update (whose cost is mostly per update, not per bearing)
+DRAIN_BATCH = MAX_QUEUE
 ENQUEUE_POLL = 0.1       # s between a waiting callback's checks that the worker still drains (else it drops)
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
@@ -163,6 +166,7 @@ class Service:
         self._behind_since: float | None = None
         self._caught_up = -math.inf
         self.pushed_back = 0      # samples that waited for room in the queue (none lost)
+        self.drain_batch = DRAIN_BATCH
         #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
         self.listeners: list[Any] = []
 
@@ -503,10 +507,8 @@ class Service:
                 now = time.monotonic()
                 if item is not None:
                     self._handle(core, item, now)
-                    # drain what is already there before the periodic work: a backlog goes
-                    # into one estimator update (the update's cost is mostly per update, not
-                    # per bearing), at most a queue's worth so the clock's work still runs
-                    for _ in range(MAX_QUEUE):
+                    # drain what is already there before the periodic work (DRAIN_BATCH)
+                    for _ in range(self.drain_batch):
                         try:
                             item = self._queue.get_nowait()
                         except queue.Empty:

@@ -1,0 +1,182 @@
+"""A burst of bearings on the vehicle's own Zenoh session, as one companion process (the
+MAVLink bridge and a camera's bearing bridge) would send it after a link outage.
+
+    python benchmarks/burst.py [--bearings 30000] [--steps 40] [--rounds 2]
+
+The service and the SITL rover (paper-2016, realtime) run in this process, each on its own
+Zenoh session over ``tcp/127.0.0.1`` (scouting off), a real SQLite journal in a temp
+folder. The mission runs until the rover has made ``--steps`` steps, is paused, and then
+``--bearings`` bearings of the source from where it stands (the scenario's bounded-uniform
+noise) are put by a BLOCK publisher on the *rover's* session: its MAVLink frames, the
+heartbeat among them, share that link with the burst. ``--heartbeat-timeout`` 1.5 s.
+
+Runs ``--rounds`` alternating pairs, each against a fresh service and rover: ``per256``
+(the worker takes at most 256 inputs before an update, as it used to) and ``batched``
+(``DRAIN_BATCH``: a backlog goes into one update). Per run: bearings drained per second
+(from the first put to the last accepted), the longest gap between two vehicle
+heartbeats as they reached the service, whether the vehicle was declared lost (the
+liveness rule of the service: silence not counted while it is behind, at most
+``backlog_grace``) and whether it would have been with ``backlog_grace`` 0 (silence from
+the last heartbeat heard: the rule before), samples the service dropped, bearings lost in
+transit (published − journaled: Zenoh closes a link whose BLOCK put waited 5 s), samples
+that waited for room (``pushed_back``), estimator updates and the longest. Last, one JSON
+line: ``{"per256_drain_per_s", "batched_drain_per_s", "drain_ratio", "per256_...",
+"batched_...": heartbeat_gap_max_s, heartbeat_lost, lost_without_grace, dropped,
+lost_in_transit, pushed_back, updates, update_ms_max}`` of each mode's run with the
+(lower) median drain rate, and the medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from ingest import free_port
+from robustloc.bridges import keys
+from robustloc.bridges.messages import Bearing
+from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import DRAIN_BATCH, Service
+from robustloc.service.journal import Journal
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+HEARTBEAT_TIMEOUT = 1.5   # s
+
+
+def wait(predicate, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return bool(predicate())
+
+
+def run_once(n: int, steps: int, drain: int, seed: int) -> dict:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    tmp = Path(tempfile.mkdtemp(prefix="robustloc-burst-"))
+    a = open_session(ZenohSettings(listen=(endpoint,)))
+    b = open_session(ZenohSettings(connect=(endpoint,)))
+    config = ServiceConfig(vehicles=(1,), max_steps=10 * steps + 400, candidates=36, journal=str(tmp / "j.db"),
+                           heartbeat_timeout=HEARTBEAT_TIMEOUT)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=seed, lockstep=False), session=b)
+    try:
+        with Service(config, session=a) as svc, sitl:
+            svc.drain_batch = drain
+            core = svc.core
+            if not wait(lambda: core.vehicles[1].steps >= steps, 60 + 2 * steps):
+                raise SystemExit(f"the mission made {core.vehicles[1].steps} of {steps} steps")
+            pause = b.get(keys.service_queryable("robustloc", "mission"), payload=json.dumps({"command": "pause"}))
+            for _reply in pause:
+                pass
+            c = core.counters
+            vs = core.vehicles[1]
+            accepted0, updates0 = c["bearing.accepted"], c["updates"]
+            src = PRESETS["paper-2016"].source
+            az = math.atan2(src[1] - vs.belief[1], src[0] - vs.belief[0])
+            noise = np.random.default_rng(seed).uniform(-0.17, 0.17, n)
+            payloads = [Bearing(vehicle=1, time=vs.telemetry_time, azimuth=az + float(e), frame="world", sigma=0.1,
+                                sensor="burst", seq=1 + i).to_bytes() for i, e in enumerate(noise)]
+            update_ms: list[float] = []
+            flush = core.flush
+
+            def timed_flush(now):
+                staged = bool(core._staged)
+                t = time.perf_counter()
+                flush(now)
+                if staged:
+                    update_ms.append(1e3 * (time.perf_counter() - t))
+
+            core.flush = timed_flush
+            gaps, done = [0.0], threading.Event()
+
+            def watch():   # the heartbeats as they reached the service (its link's callback)
+                prev = svc._heard.get(1)
+                while not done.is_set():
+                    h = svc._heard.get(1)
+                    if h != prev:
+                        gaps.append(h - prev)
+                        prev = h
+                    done.wait(0.002)
+
+            watcher = threading.Thread(target=watch, daemon=True)
+            watcher.start()
+            pub = b.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
+            lost0 = c["vehicle.heartbeat_lost"]
+            t0 = time.monotonic()
+            for p in payloads:
+                pub.put(p)
+            # until all are accepted, or no progress for 10 s (lost in transit)
+            last, still = -1, time.monotonic()
+            while c["bearing.accepted"] - accepted0 < n:
+                got = c["bearing.accepted"]
+                if got != last:
+                    last, still, t_last = got, time.monotonic(), time.monotonic()
+                elif time.monotonic() - still > 10.0:
+                    break
+                time.sleep(0.005)
+            else:
+                t_last = time.monotonic()
+            drained = c["bearing.accepted"] - accepted0
+            time.sleep(2.0 * HEARTBEAT_TIMEOUT)   # a verdict after the burst would show here
+            done.set()
+            watcher.join(2)
+            pub.undeclare()
+            out = {"drain_per_s": round(drained / (t_last - t0)), "drained": drained,
+                   "heartbeat_gap_max_s": round(max(gaps), 2),
+                   "heartbeat_lost": c["vehicle.heartbeat_lost"] - lost0,
+                   "lost_without_grace": max(gaps) > HEARTBEAT_TIMEOUT,
+                   "dropped": svc.dropped, "pushed_back": svc.pushed_back, "updates": c["updates"] - updates0,
+                   "update_ms_max": round(max(update_ms or [0.0]))}
+    finally:
+        b.close()
+        a.close()
+    with Journal(tmp / "j.db") as j:
+        journaled = sum(1 for ev in j.events() if ev.kind == "bearing" and ev.payload.get("sensor") == "burst")
+    out["lost_in_transit"] = n - journaled
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bearings", type=int, default=30_000)
+    ap.add_argument("--steps", type=int, default=40, help="steps the rover makes before the burst (default 40)")
+    ap.add_argument("--rounds", type=int, default=2, help="alternating rounds of both modes (default 2)")
+    args = ap.parse_args()
+    if args.bearings < 1 or args.steps < 1 or args.rounds < 1:
+        ap.error("--bearings, --steps and --rounds must be at least 1")
+    runs: dict[str, list[dict]] = {"per256": [], "batched": []}
+    for r in range(args.rounds):   # alternating, so both see the same machine
+        runs["per256"].append(run_once(args.bearings, args.steps, 256, 3 + r))
+        runs["batched"].append(run_once(args.bearings, args.steps, DRAIN_BATCH, 3 + r))
+    print(f"machine: {platform.machine()} python {platform.python_version()}; {args.bearings} bearings on the "
+          f"rover's session after {args.steps} steps; {args.rounds} alternating round(s)")
+    for mode, rs in runs.items():
+        for r in rs:
+            print(f"  {mode:8s} {r['drain_per_s']:6d} bearings/s; heartbeat held {r['heartbeat_gap_max_s']} s, "
+                  f"lost {r['heartbeat_lost']} (without the grace: {r['lost_without_grace']}); dropped {r['dropped']}, "
+                  f"lost in transit {r['lost_in_transit']}; pushed back {r['pushed_back']}; {r['updates']} updates, "
+                  f"longest {r['update_ms_max']} ms")
+    med = {m: sorted(rs, key=lambda r: r["drain_per_s"])[(len(rs) - 1) // 2] for m, rs in runs.items()}
+    line = {"bearings": args.bearings, "steps": args.steps, "rounds": args.rounds,
+            "drain_ratio": round(med["batched"]["drain_per_s"] / max(med["per256"]["drain_per_s"], 1), 2),
+            "per256_drain_median": statistics.median(r["drain_per_s"] for r in runs["per256"]),
+            "batched_drain_median": statistics.median(r["drain_per_s"] for r in runs["batched"])}
+    for mode, r in med.items():
+        line.update({f"{mode}_{k}": v for k, v in r.items()})
+    print(json.dumps(line))
+
+
+if __name__ == "__main__":
+    main()
