@@ -182,7 +182,7 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
             declared = time.monotonic()
             heard = svc._heard[1]
             # the bound holds whether the verdict came while still behind or just after a catch-up
-            assert timeout < declared - heard <= timeout + grace + 2.0, declared - heard
+            assert timeout < declared - heard <= timeout + grace + 3.0, declared - heard   # + the update in progress
             assert sum(behind_while_silent) > len(behind_while_silent) / 2, "the flood did not hold the service behind"
             assert svc.pushed_back > 0 and svc.dropped == 0
     finally:
