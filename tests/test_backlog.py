@@ -17,8 +17,9 @@ import time
 import numpy as np
 import zenoh
 
-from conftest import journal_event_count, open_zenoh_pair, query_json, wait_until, zenoh_config
+from conftest import ZenohPair, free_port, journal_event_count, open_zenoh_pair, query_json, wait_until
 from robustloc.bridges import keys
+from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
@@ -29,6 +30,20 @@ from robustloc.sim.sitl import SitlConfig, SitlVehicle
 from test_faults_reboot import Rovers
 
 BURST = 12_000   # bearings: three queues' worth
+
+
+def open_pair() -> ZenohPair:
+    """Two sessions as the project opens them (bridges.zenoh_session: peer, scouting off,
+    loopback TCP), as the service and a rover's companion process would have them."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    a = open_session(ZenohSettings(listen=(endpoint,)))
+    b = open_session(ZenohSettings(connect=(endpoint,)))
+    if not wait_until(lambda: list(b.info.peers_zid()), 10):
+        b.close()
+        a.close()
+        raise AssertionError(f"the sessions did not connect on {endpoint}")
+    return ZenohPair(a, b, endpoint)
 
 
 def burst_bearings(svc: Service, n: int, sensor: str = "burst") -> list[bytes]:
@@ -49,7 +64,7 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
     runs: the heartbeat is held back behind them, yet the vehicle is not lost; every
     bearing is accepted and journaled once, none dropped; the queue really pushed back;
     no target went out while the service was behind; the mission goes on afterwards."""
-    pair = open_zenoh_pair()
+    pair = open_pair()
     config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
                            heartbeat_timeout=1.5)
     sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=False), session=pair.b)
@@ -113,11 +128,9 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
 def flood_process(endpoint: str, t: float, azimuth: float) -> None:
     """A sensor in its own process (its own GIL: nothing here slows the service): new
     bearings, each accepted and journaled, as fast as a BLOCK publisher can put them,
-    until stdin closes. It waits as long as the service pushes back (Zenoh's default
-    closes a link whose BLOCK put waited 5 s)."""
-    conf = zenoh_config(connect=(endpoint,))
-    conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", "600000000")
-    session = zenoh.open(conf)
+    until stdin closes. Its session is the project's (bridges.zenoh_session): a BLOCK put
+    waits out the service's push-back instead of Zenoh closing the link after 5 s."""
+    session = open_session(ZenohSettings(connect=(endpoint,)))
     pub = session.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
