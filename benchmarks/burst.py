@@ -3,9 +3,10 @@ MAVLink bridge and a camera's bearing bridge) would send it after a link outage.
 
     python benchmarks/burst.py [--bearings 30000] [--steps 40] [--rounds 2]
 
-The service and the SITL rover (paper-2016, realtime) run in this process, each on its own
-Zenoh session over ``tcp/127.0.0.1`` (scouting off), a real SQLite journal in a temp
-folder. The mission runs until the rover has made ``--steps`` steps, is paused, and then
+The service runs in this process (its own Zenoh session on a free loopback port, a real
+SQLite journal in a temp folder); the SITL rover (paper-2016, realtime) runs in a second
+process, its own session over ``tcp/127.0.0.1``, as a rover's companion process would (two
+sessions in one process share Zenoh's runtime threads, and a burst then stalls both). The mission runs until the rover has made ``--steps`` steps, is paused, and then
 ``--bearings`` bearings of the source from where it stands (the scenario's bounded-uniform
 noise) are put by a BLOCK publisher on the *rover's* session: its MAVLink frames, the
 heartbeat among them, share that link with the burst. ``--heartbeat-timeout`` 1.5 s.
@@ -33,6 +34,8 @@ import json
 import math
 import platform
 import statistics
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -63,31 +66,51 @@ def wait(predicate, timeout: float) -> bool:
     return bool(predicate())
 
 
+def rover_process(endpoint: str, seed: int) -> None:
+    """The rover and its camera's bearings on one session, in their own process: the SITL
+    drives; on ``burst N T AZ`` from stdin, N bearings at time T around azimuth AZ go out
+    through a BLOCK publisher on the same session; prints ``done``; ends when stdin closes."""
+    b = open_session(ZenohSettings(connect=(endpoint,)))
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=seed, lockstep=False), session=b)
+    with sitl:
+        pub = b.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
+        print("ready", flush=True)
+        for line in sys.stdin:
+            _word, n, t, az = line.split()
+            noise = np.random.default_rng(seed).uniform(-0.17, 0.17, int(n))
+            payloads = [Bearing(vehicle=1, time=float(t), azimuth=float(az) + float(e), frame="world", sigma=0.1,
+                                sensor="burst", seq=1 + i).to_bytes() for i, e in enumerate(noise)]
+            for p in payloads:
+                pub.put(p)
+            print("done", flush=True)
+        pub.undeclare()
+    b.close()
+
+
 def run_once(n: int, steps: int, drain: int, seed: int) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     tmp = Path(tempfile.mkdtemp(prefix="robustloc-burst-"))
     a = open_session(ZenohSettings(listen=(endpoint,)))
-    b = open_session(ZenohSettings(connect=(endpoint,)))
     config = ServiceConfig(vehicles=(1,), max_steps=10 * steps + 400, candidates=36, journal=str(tmp / "j.db"),
                            heartbeat_timeout=HEARTBEAT_TIMEOUT)
-    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=seed, lockstep=False), session=b)
+    rover = subprocess.Popen([sys.executable, __file__, "--rover-process", endpoint, "--seed", str(seed)],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
-        with Service(config, session=a) as svc, sitl:
+        if rover.stdout.readline().strip() != "ready":
+            raise SystemExit("the rover process did not start")
+        with Service(config, session=a) as svc:
             svc.drain_batch = drain
             core = svc.core
             if not wait(lambda: core.vehicles[1].steps >= steps, 60 + 2 * steps):
                 raise SystemExit(f"the mission made {core.vehicles[1].steps} of {steps} steps")
-            pause = b.get(keys.service_queryable("robustloc", "mission"), payload=json.dumps({"command": "pause"}))
-            for _reply in pause:
+            for _reply in a.get(keys.service_queryable("robustloc", "mission"),
+                                payload=json.dumps({"command": "pause"})):
                 pass
             c = core.counters
             vs = core.vehicles[1]
             accepted0, updates0 = c["bearing.accepted"], c["updates"]
             src = PRESETS["paper-2016"].source
             az = math.atan2(src[1] - vs.belief[1], src[0] - vs.belief[0])
-            noise = np.random.default_rng(seed).uniform(-0.17, 0.17, n)
-            payloads = [Bearing(vehicle=1, time=vs.telemetry_time, azimuth=az + float(e), frame="world", sigma=0.1,
-                                sensor="burst", seq=1 + i).to_bytes() for i, e in enumerate(noise)]
             update_ms: list[float] = []
             flush = core.flush
 
@@ -112,13 +135,12 @@ def run_once(n: int, steps: int, drain: int, seed: int) -> dict:
 
             watcher = threading.Thread(target=watch, daemon=True)
             watcher.start()
-            pub = b.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
             lost0 = c["vehicle.heartbeat_lost"]
             t0 = time.monotonic()
-            for p in payloads:
-                pub.put(p)
+            rover.stdin.write(f"burst {n} {vs.telemetry_time!r} {az!r}\n")
+            rover.stdin.flush()
             # until all are accepted, or no progress for 10 s (lost in transit)
-            last, still = -1, time.monotonic()
+            last, still, t_last = -1, time.monotonic(), time.monotonic()
             while c["bearing.accepted"] - accepted0 < n:
                 got = c["bearing.accepted"]
                 if got != last:
@@ -132,7 +154,6 @@ def run_once(n: int, steps: int, drain: int, seed: int) -> dict:
             time.sleep(2.0 * HEARTBEAT_TIMEOUT)   # a verdict after the burst would show here
             done.set()
             watcher.join(2)
-            pub.undeclare()
             out = {"drain_per_s": round(drained / (t_last - t0)), "drained": drained,
                    "heartbeat_gap_max_s": round(max(gaps), 2),
                    "heartbeat_lost": c["vehicle.heartbeat_lost"] - lost0,
@@ -140,7 +161,8 @@ def run_once(n: int, steps: int, drain: int, seed: int) -> dict:
                    "dropped": svc.dropped, "pushed_back": svc.pushed_back, "updates": c["updates"] - updates0,
                    "update_ms_max": round(max(update_ms or [0.0]))}
     finally:
-        b.close()
+        rover.stdin.close()
+        rover.wait(60)
         a.close()
     with Journal(tmp / "j.db") as j:
         journaled = sum(1 for ev in j.events() if ev.kind == "bearing" and ev.payload.get("sensor") == "burst")
@@ -153,7 +175,12 @@ def main() -> None:
     ap.add_argument("--bearings", type=int, default=30_000)
     ap.add_argument("--steps", type=int, default=40, help="steps the rover makes before the burst (default 40)")
     ap.add_argument("--rounds", type=int, default=2, help="alternating rounds of both modes (default 2)")
+    ap.add_argument("--rover-process", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    ap.add_argument("--seed", type=int, default=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.rover_process:
+        rover_process(args.rover_process, args.seed)
+        return
     if args.bearings < 1 or args.steps < 1 or args.rounds < 1:
         ap.error("--bearings, --steps and --rounds must be at least 1")
     runs: dict[str, list[dict]] = {"per256": [], "batched": []}

@@ -29,10 +29,6 @@ logger = logging.getLogger(__name__)
 
 ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
 MODES = ("peer", "client", "router")
-#: s a CongestionControl.BLOCK put may wait for room before Zenoh closes the link (its
-#: default is 5 s): a receiver pushing back on a burst (the service, its queue full) is
-#: slow, not gone; a gone one is closed by the lease (10 s) first. A config file sets its own
-BLOCK_WAIT_BEFORE_CLOSE = 60.0
 
 
 _RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+")
@@ -122,8 +118,6 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
         conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
-                          str(int(BLOCK_WAIT_BEFORE_CLOSE * 1e6)))   # microseconds
     except (zenoh.ZError, ValueError) as exc:
         raise ConfigError(f"invalid zenoh settings: {zenoh_error_text(exc)}") from exc
     return conf

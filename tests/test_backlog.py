@@ -19,7 +19,7 @@ import zenoh
 
 from conftest import ZenohPair, free_port, journal_event_count, open_zenoh_pair, query_json, wait_until
 from robustloc.bridges import keys
-from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.bridges.zenoh_session import ZenohSettings, make_config, open_session
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
@@ -128,9 +128,11 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
 def flood_process(endpoint: str, t: float, azimuth: float) -> None:
     """A sensor in its own process (its own GIL: nothing here slows the service): new
     bearings, each accepted and journaled, as fast as a BLOCK publisher can put them,
-    until stdin closes. Its session is the project's (bridges.zenoh_session): a BLOCK put
-    waits out the service's push-back instead of Zenoh closing the link after 5 s."""
-    session = open_session(ZenohSettings(connect=(endpoint,)))
+    until stdin closes. It waits as long as the service pushes back: Zenoh's default
+    closes a link whose BLOCK put waited 5 s."""
+    conf = make_config(ZenohSettings(connect=(endpoint,)))
+    conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", "600000000")
+    session = zenoh.open(conf)
     pub = session.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()

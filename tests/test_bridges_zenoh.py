@@ -21,8 +21,6 @@ def test_defaults_are_peer_no_scouting_no_endpoints():
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("listen/endpoints")) == []
     assert json.loads(conf.get_json("connect/endpoints")) == []
-    # a BLOCK put waits out a receiver's push-back (60 s, not Zenoh's 5 s) before the link closes
-    assert json.loads(conf.get_json("transport/link/tx/queue/congestion_control/block/wait_before_close")) == 60_000_000
 
 
 def test_bad_settings_rejected():
