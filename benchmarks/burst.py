@@ -43,8 +43,8 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
+from ingest import alternating, free_port
 
-from ingest import free_port
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
@@ -183,10 +183,8 @@ def main() -> None:
         return
     if args.bearings < 1 or args.steps < 1 or args.rounds < 1:
         ap.error("--bearings, --steps and --rounds must be at least 1")
-    runs: dict[str, list[dict]] = {"per256": [], "batched": []}
-    for r in range(args.rounds):   # alternating, so both see the same machine
-        runs["per256"].append(run_once(args.bearings, args.steps, 256, 3 + r))
-        runs["batched"].append(run_once(args.bearings, args.steps, DRAIN_BATCH, 3 + r))
+    runs = alternating(args.rounds, {"per256": lambda r: run_once(args.bearings, args.steps, 256, 3 + r),
+                                     "batched": lambda r: run_once(args.bearings, args.steps, DRAIN_BATCH, 3 + r)})
     print(f"machine: {platform.machine()} python {platform.python_version()}; {args.bearings} bearings on the "
           f"rover's session after {args.steps} steps; {args.rounds} alternating round(s)")
     for mode, rs in runs.items():

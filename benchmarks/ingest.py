@@ -33,6 +33,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -47,6 +48,16 @@ from robustloc.service.heap import trim_heap
 from robustloc.service.journal import Journal
 
 SIGMA = math.radians(10.0) / math.sqrt(3.0)
+
+
+def alternating(rounds: int, modes: dict[str, Callable[[int], dict]]) -> dict[str, list[dict]]:
+    """Each mode's ``run(round)`` once a round, in turn, so every mode sees the same
+    machine: mode -> its runs' results, in order."""
+    runs: dict[str, list[dict]] = {mode: [] for mode in modes}
+    for r in range(rounds):
+        for mode, run in modes.items():
+            runs[mode].append(run(r))
+    return runs
 
 
 def free_port() -> int:

@@ -36,7 +36,7 @@ import threading
 import time
 from pathlib import Path
 
-from ingest import SIGMA, free_port, vehicle_links
+from ingest import SIGMA, alternating, free_port, vehicle_links
 
 from robustloc.bridges.messages import Bearing, Diagnostics
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
@@ -151,10 +151,8 @@ def main() -> None:
     if args.flood_process:
         flood_process(args.flood_process, args.bad)
         return
-    runs: dict[str, list[dict]] = {"every": [], "coalesced": []}
-    for _ in range(args.rounds):   # alternating, so both see the same machine
-        runs["every"].append(run_once(args.bad, 0.0))
-        runs["coalesced"].append(run_once(args.bad, DIAGNOSTICS_INTERVAL))
+    runs = alternating(args.rounds, {"every": lambda _r: run_once(args.bad, 0.0),
+                                     "coalesced": lambda _r: run_once(args.bad, DIAGNOSTICS_INTERVAL)})
     print(f"machine: {platform.machine()} python {platform.python_version()}; {args.bad} refused bearings, "
           f"one good one in the middle; {args.rounds} alternating round(s)")
     for mode, rs in runs.items():

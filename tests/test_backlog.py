@@ -16,18 +16,18 @@ import time
 
 import numpy as np
 import zenoh
-
 from conftest import ZenohPair, free_port, journal_event_count, open_zenoh_pair, query_json, wait_until
+from test_faults_reboot import Rovers
+
 from robustloc.bridges import keys
-from robustloc.bridges.zenoh_session import ZenohSettings, make_config, open_session
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
+from robustloc.bridges.zenoh_session import ZenohSettings, make_config, open_session
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import open_existing
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
-from test_faults_reboot import Rovers
 
 BURST = 12_000   # bearings: three queues' worth
 
