@@ -8,6 +8,7 @@ tried (one plan with it), journaled, then applied, or journaled as refused; a mi
 from __future__ import annotations
 
 import json
+import math
 import time
 from typing import Any
 
@@ -50,6 +51,7 @@ REPLY_SCHEMAS = {
                        "vehicles_lost": {"type": "array", "items": {"type": "integer"}},
                        "vehicles_rebooted": {"type": "array", "items": {"type": "integer"}},
                        "vehicles_not_ready": {"type": "array", "items": {"type": "integer"}},
+                       "input_behind": {"type": "boolean"},
                        "uptime_s": {"type": "number"}, "last_update_age_s": {"type": ["number", "null"]}},
     },
     "config": {
@@ -234,16 +236,19 @@ class ServiceApi:
         waiting = [v for v, vs in self.vehicles.items() if vs.link == Link.WAITING]
         # held: they moved max_moves_without_bearing times in a row without a new bearing
         blind = [v for v, vs in self.vehicles.items() if vs.phase == Phase.NO_BEARINGS]
+        # behind on its input: its queue full, inputs held upstream, no command started until caught up
+        behind = self.behind_until() == math.inf
         reasons = ([] if worker_alive else ["the worker is not alive"]) + [
             f"vehicle {v}: {why}" for group, why in (
                 (waiting, "never heard (waiting for its heartbeat)"), (lost, "heartbeat lost"),
                 (rebooted, "rebooted, out of the mission"), (not_ready, "not ready (GUIDED and arming refused)"),
                 (blind, f"no bearings: held after {self.config.max_moves_without_bearing} moves without one"))
-            for v in group]
+            for v in group] + (["behind on its input (queue full, inputs held upstream)"] if behind else [])
         status = "degraded" if reasons else "ok"
         return {"status": status, "reasons": reasons, "worker_alive": worker_alive, "mission": self.mission,
                 "vehicles_waiting": waiting, "vehicles_without_bearings": blind,
                 "vehicles_lost": lost, "vehicles_rebooted": rebooted, "vehicles_not_ready": not_ready,
+                "input_behind": behind,
                 "vehicles_paused_by_operator": [v for v, vs in self.vehicles.items() if vs.control == Control.OPERATOR],
                 "paused_by_operator": self.counters.get("vehicle.paused_by_operator", 0), "uptime_s": round(now - self.started_wall, 3),
                 "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),

@@ -560,8 +560,8 @@ class VehicleControl:
     def _configure(self, vs: VehicleState, now: float) -> None:
         """Toward GUIDED and armed: observe, and command only a vehicle the service
         controls while the mission runs (a ground station's choice stands otherwise)."""
-        if not vs.clock_checked:
-            return   # until a telemetry sample in order (:meth:`handle_mavlink`)
+        if not vs.clock_checked or self.input_behind:
+            return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up
         if vs.own_change is not None:
             if now - vs.own_change[2] <= self.config.heartbeat_timeout:
                 return   # its own HOLD (or disarm) is on the way: the last heartbeat predates it
