@@ -24,6 +24,7 @@ Parallelism: ``jobs`` worker processes (``spawn``); tasks are submitted and merg
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -65,7 +66,9 @@ class CompareConfig:
     jobs: int = 1
     guard: bool = True
     candidates: int = 360
-    baseline: str = REFERENCE
+    #: the rule every strategy is paired against; None: identification-d when it is among the
+    #: strategies, else no pairing (summary.json's ``baseline`` is then null)
+    baseline: str | None = None
 
     def __post_init__(self) -> None:
         for name, lo in (("runs", 1), ("steps", 3), ("jobs", 1), ("candidates", 3)):
@@ -79,8 +82,13 @@ class CompareConfig:
         if not self.strategies:
             raise ConfigError("no strategy selected")
         parse_strategies(",".join(self.strategies))
-        if parse_strategies(self.baseline) != (self.baseline,):
+        if self.baseline is None:
+            object.__setattr__(self, "baseline", REFERENCE if REFERENCE in self.strategies else None)
+        elif parse_strategies(self.baseline) != (self.baseline,):
             raise ConfigError(f"baseline must be a canonical rule name, got {self.baseline!r}")
+        elif self.baseline not in self.strategies:
+            raise ConfigError(f"baseline {self.baseline} is not among the strategies ({', '.join(self.strategies)}): "
+                              "add it to --strategies")
 
     def specs(self) -> list[RunSpec]:
         """Every (strategy, run) task, in merge order."""
@@ -103,10 +111,26 @@ class CompareResult:
 # Running
 # ----------------------------------------------------------------------------------------------
 
-def _worker_init() -> None:
+def _worker_init(log_level: int = logging.NOTSET) -> None:
     # tiny matrices: BLAS threads only contend with the other worker
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    # a spawned worker starts unconfigured: the parent's threshold for the project's log
+    # (``--quiet``: ERROR) keeps its warnings off stderr there too
+    logging.getLogger("robustloc").setLevel(log_level)
+
+
+@contextlib.contextmanager
+def project_log_level(level: int):
+    """Within the block, the project's log (logger ``robustloc``) passes only records at
+    ``level`` or above, in this process and in the workers :func:`run_specs` starts."""
+    logger = logging.getLogger("robustloc")
+    old = logger.level
+    logger.setLevel(level)
+    try:
+        yield
+    finally:
+        logger.setLevel(old)
 
 
 def run_all(config: CompareConfig, progress: bool = False) -> list[RunResult]:
@@ -126,7 +150,8 @@ def run_specs(specs: list[RunSpec], jobs: int = 1, progress: bool = False) -> li
         else:
             ctx = multiprocessing.get_context("spawn")
             chunk = max(1, min(8, len(specs) // (8 * jobs)))
-            with ctx.Pool(jobs, initializer=_worker_init) as pool:
+            level = logging.getLogger("robustloc").getEffectiveLevel()
+            with ctx.Pool(jobs, initializer=_worker_init, initargs=(level,)) as pool:
                 for res in pool.imap(simulate_run, specs, chunksize=chunk):
                     results.append(res)
                     bar.update(1)
@@ -173,18 +198,19 @@ def compare(scenario: str | Scenario = "paper-2016", *, runs: int = 200, steps: 
             strategies: str | tuple[str, ...] | None = None, estimator: str = "graph", seed: int = 0,
             jobs: int = 1, out: str | Path = "out/compare", guard: bool = True, candidates: int = 360,
             progress: bool = False, figures: bool = True, command: str | None = None,
-            baseline: str = REFERENCE) -> CompareResult:
+            baseline: str | None = None) -> CompareResult:
     """Run the comparison and write runs.csv, summary.json, summary.md and the figures to ``out``.
 
     ``scenario``: preset name, TOML path or Scenario; ``steps``: default the scenario's;
     ``strategies``: "a,b" or a tuple (default all); ``baseline``: the rule every strategy is
-    paired against (skipped when it is not among the strategies). Bad arguments raise ConfigError.
+    paired against, one of the strategies (None: identification-d when it is among them, else
+    no pairing). Bad arguments raise ConfigError before any run.
     """
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     names = strategies if isinstance(strategies, tuple) else parse_strategies(strategies)
     config = CompareConfig(scenario=scn, strategies=names, runs=runs, steps=scn.steps if steps is None else steps,
                            estimator=estimator, seed=seed, jobs=jobs, guard=guard, candidates=candidates,
-                           baseline=parse_strategies(baseline)[0])
+                           baseline=None if baseline is None else parse_strategies(baseline)[0])
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -252,24 +278,34 @@ def register(subparsers) -> None:
     p.add_argument("--strategies", default=None, help=f"comma-separated subset of: {', '.join(STRATEGIES)} (default: all of "
                         f"these), and the compare-only {', '.join(ORACLES)} (know the true source)")
     p.add_argument("--estimator", default="graph", help="graph (GTSAM iSAM2, default) or implicit (pseudo-linear)")
-    p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    p.add_argument("--seed", type=int, default=None, help="base seed (default 0; not with --seeds)")
     p.add_argument("--grid", default=None, metavar="FILE",
                    help="a grid file (TOML): strategies x scenarios in one run, OUT/<scenario>/ each and "
                         "OUT/grid.md, grid.json, grid.png; the file's settings replace --runs, --steps, "
                         "--strategies, --seed, --estimator, --candidates, --baseline, --no-guard")
     p.add_argument("--seeds", default=None,
                    help="comma-separated seeds: one comparison per seed in OUT/seed-N and OUT/seeds.md side by side")
-    p.add_argument("--candidates", type=int, default=360, help="candidate headings per plan (default 360)")
-    p.add_argument("--baseline", default=REFERENCE,
-                   help=f"rule every strategy is paired against (default {REFERENCE}, the paper's classical design)")
+    p.add_argument("--candidates", type=int, default=360,
+                   help="candidate headings per plan (default 360; at least 3, the planner's minimum)")
+    p.add_argument("--baseline", default=None,
+                   help=f"rule every strategy is paired against, one of --strategies (default {REFERENCE}, the "
+                        "paper's classical design, when among them; else no pairing)")
     p.add_argument("--no-guard", action="store_true",
                    help="turn the trap guard off: the greedy criteria as published (line-of-sight trap visible)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar, no result line, and the project's log below ERROR kept off stderr")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    if args.seeds is not None and args.seed is not None:
+        raise ConfigError("--seed and --seeds cannot be combined: --seeds N,M names every seed")
+    with project_log_level(logging.ERROR) if args.quiet else contextlib.nullcontext():
+        return _run(args)
+
+
+def _run(args) -> int:
     if not kernel_loaded():
         print("warning: the planner's compiled kernel is not built (pip install -e . builds it): "
               "the same decisions, several times slower", file=sys.stderr)
@@ -294,17 +330,18 @@ def run(args) -> int:
         if not args.quiet:
             print(f"wrote {Path(args.out) / 'seeds.md'} ({len(results)} seeds)")
         return 0
-    result = compare(args.scenario, seed=args.seed, out=args.out, **kwargs)
+    result = compare(args.scenario, seed=args.seed or 0, out=args.out, **kwargs)
     if not args.quiet:
         print(f"wrote {result.csv_path.parent} in {result.wall_seconds:.1f} s")
         c = result.summary["claims"].get("best_30_percent_lower")
-        if c:
+        if c and c.get("best"):
             ci = ", ".join("–" if v is None else f"{v:.3f}" for v in c["median_ratio_ci"])
+            why = f" ({c['why']})" if c.get("why") else ""
             print(f"best uncertainty-aware rule: {c['best']}, paired median error ratio to {REFERENCE} "
                   f"{c['median_ratio']:.3f} [95 % CI {ci}], {c['divergent_runs']} divergent; "
-                  f"at least 30 % lower (CI upper end <= 0.70, no divergent run): {c['result']}")
+                  f"at least 30 % lower (CI upper end <= 0.70, no divergent run): {c['result']}{why}")
     return 0
 
 
-__all__ = ["CompareConfig", "CompareResult", "compare", "compare_seeds", "csv_text", "register", "run", "run_all",
-           "run_specs"]
+__all__ = ["CompareConfig", "CompareResult", "compare", "compare_seeds", "csv_text", "project_log_level", "register",
+           "run", "run_all", "run_specs"]

@@ -10,7 +10,7 @@ The grid file (TOML) names the scenarios and the strategies and the comparison's
     guard = false             # the trap guard of the uncertainty/posterior/lookahead families
     estimator = "graph"       # or "implicit"
     candidates = 360
-    baseline = "identification-d"
+    baseline = "identification-d"   # optional, one of the strategies; default identification-d if listed
 
 A scenario is a preset (``sim.scenarios.PRESETS``), a case of the estimator grid
 (``sim.scenarios.CASES``: the noise kinds and geometries that ``benchmarks/estimator_grid.py``
@@ -50,7 +50,7 @@ class Grid:
     guard: bool = True
     estimator: str = "graph"
     candidates: int = 360
-    baseline: str = REFERENCE
+    baseline: str | None = None     # None: identification-d when listed, else no pairing
 
 
 def load_grid(path: str | Path) -> Grid:
@@ -93,9 +93,12 @@ def load_grid(path: str | Path) -> Grid:
             raise ConfigError(f"grid file {path}: {key} must be an integer, got {v!r}")
     try:
         strategies = parse_strategies(",".join(strategies))
-        baseline = parse_strategies(data.get("baseline", REFERENCE))[0]
+        baseline = parse_strategies(data["baseline"])[0] if "baseline" in data else None
     except ConfigError as exc:
         raise ConfigError(f"grid file {path}: {exc}") from None
+    if baseline is not None and baseline not in strategies:
+        raise ConfigError(f"grid file {path}: baseline {baseline} is not among the strategies")
+    baseline = baseline or (REFERENCE if REFERENCE in strategies else None)
     return Grid(tuple(scenarios), strategies, runs=data.get("runs", 40), steps=data.get("steps"),
                 seed=data.get("seed", 0), guard=guard, estimator=estimator, candidates=data.get("candidates", 360),
                 baseline=baseline)

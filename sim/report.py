@@ -31,7 +31,8 @@ import numpy as np
 
 from robustloc.graphs.planner import kernel_loaded
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
-from robustloc.sim.stats import bootstrap_ci, chi2_even_quantile, holm, nees_test, paired_comparison, steps_to_accuracy, verdict
+from robustloc.sim.stats import (bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
+                                 paired_comparison, steps_to_accuracy, verdict)
 from robustloc.sim.strategies import family
 
 CHI2_2_95 = chi2_even_quantile(0.95, 2)   # 95 % quantile of chi^2 with 2 dof, 5.99
@@ -172,11 +173,13 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
                 "reached": _num(np.mean(np.isfinite(reach)))}
         per[s] = entry
     baseline = getattr(config, "baseline", REFERENCE)
+    baseline = baseline if baseline in data else None       # the one actually paired against, or none
     for s, block in paired_block(data, config.strategies, baseline, cps, rng).items():
         per[s]["paired"] = block
     summary = {
         "scenario": scn.name, "vehicles": scn.n_vehicles, "estimator": config.estimator, "runs": config.runs, "steps": config.steps,
         "seed": config.seed, "jobs": config.jobs, "guard": config.guard, "candidates": config.candidates,
+        "step": scn.step, "path_length": config.steps * scn.step,
         "checkpoints": [str(c) for c in cps], "initial_range": initial_range, "divergence_threshold": threshold,
         "baseline": baseline, "alpha": ALPHA, "accuracy_levels": list(ACCURACY_LEVELS),
         "wall_seconds": round(wall_seconds, 3),
@@ -239,57 +242,138 @@ def _result(holds: bool, significant_other_way: bool = False) -> str:
     return "holds" if holds else ("does not hold" if significant_other_way else "not significant")
 
 
+#: the band of final distance / initial range that counts as circling, and the end of "closes in"
+CIRCLE_BAND = (0.8, 1.2)
+SPIRAL_BELOW = 0.8
+#: the shortest path, x the initial range, on which the shape claims can be judged: a robot that
+#: starts tangent to the circle (as every rule's first heading, perpendicular to the first
+#: bearing) and never turns leaves the circle band only after sqrt(1.2^2 - 1) = 0.66 x the
+#: initial range; a circle has then turned 38 deg, and a spiral at 18 deg or more off the
+#: tangent (range falling by sin of that angle per metre) has reached 0.8 x
+MIN_SHAPE_PATH = math.sqrt(CIRCLE_BAND[1] ** 2 - 1.0)
+
+
+def _runs(n: int) -> str:
+    return f"{n} run" + ("" if n == 1 else "s")
+
+
+def _too_few_runs(runs: int, comparisons: int, alpha: float) -> str | None:
+    """Why a verdict over ``comparisons`` Holm-adjusted signed-rank tests cannot be significant
+    with ``runs`` pairs (None when it can)."""
+    need = min_runs_for_significance(alpha, comparisons)
+    if runs >= need:
+        return None
+    holm_text = f", Holm-adjusted over {comparisons} strategies" if comparisons > 1 else ""
+    smallest = "2^(1-n)" if comparisons == 1 else f"{comparisons} x 2^(1-n)"
+    return (f"{_runs(runs)}, fewer than {need}: the fewest at which the exact two-sided signed-rank test"
+            f"{holm_text} can reach p < {alpha:g}, its smallest p being {smallest}")
+
+
+def _shape_untestable(summary: dict) -> str | None:
+    """Why the circle / spiral claims cannot be judged on this run (None when they can): fewer
+    runs than a test at ALPHA needs (the sign test of "every run on one side" is 2^(1-n)), or a
+    path shorter than MIN_SHAPE_PATH x the initial range."""
+    why = _too_few_runs(summary["runs"], 1, summary["alpha"])
+    if why is not None:
+        return why
+    length = summary["path_length"] / summary["initial_range"]
+    if length < MIN_SHAPE_PATH:
+        return (f"the path ({summary['steps']} steps x {summary['step']:g} m) is {length:.2g} x the initial range, "
+                f"shorter than {MIN_SHAPE_PATH:.2f} x: a straight line from the same tangent start would also end "
+                f"within {CIRCLE_BAND[0]}–{CIRCLE_BAND[1]} x, and a circle would have turned less than "
+                f"{math.degrees(MIN_SHAPE_PATH):.0f}°")
+    return None
+
+
+def _untestable(why: str, **numbers) -> dict:
+    return numbers | {"holds": None, "testable": False, "why": why, "result": "not testable"}
+
+
+def reference_comparisons(summary: dict) -> int:
+    """How many strategies the paired tests against identification-d are Holm-adjusted over."""
+    if summary.get("baseline") == REFERENCE:
+        return sum(1 for e in summary["strategies"].values() if e.get("paired"))
+    return len(summary.get("paired_identification_d", {}))
+
+
 def claims(summary: dict) -> dict:
     """The paper's qualitative claims (§3.3, Fig. 1), checked on the summary numbers.
 
-    Each claim has ``result`` "holds", "not significant" or "does not hold" (and ``holds``):
+    Each claim has ``result`` "holds", "not significant", "does not hold" or "not testable"
+    (with ``why``), and ``holds`` (None when not testable). A claim is judged only when the
+    run could refute it:
 
     - circle: identification-d's final distance within 0.8..1.2 x the initial range;
     - spiral: uncertainty-d / posterior-d / paper-uncertainty-d end closer than 0.8 x the
-      initial range (the upper end of the 95 % CI of the mean final distance);
+      initial range (the upper end of the 95 % CI of the mean final distance); both shape
+      claims need at least :func:`~robustloc.sim.stats.min_runs_for_significance` runs (6 at
+      5 %) and a path of at least :data:`MIN_SHAPE_PATH` x the initial range;
     - error: uncertainty-d / paper-uncertainty-d localise better than identification-d at the
       last step: the paired verdict is "lower" (CI of the median per-run ratio below 1 and
       Holm-adjusted Wilcoxon p < ALPHA); "does not hold" when it is significantly "higher";
     - 30 % lower: the best uncertainty-aware rule (fewest divergent runs, then the smallest
       median ratio) has the upper end of its ratio CI at or below 0.70, a "lower" verdict
       and no divergent run. Choosing the best and then testing it is covered by Holm's
-      adjustment over every strategy.
+      adjustment over every strategy. Both need the runs at which the Holm-adjusted exact
+      signed-rank test over those strategies can reach p < ALPHA, and identification-d run.
     """
     per = summary["strategies"]
     initial = summary["initial_range"]
+    shape_why = _shape_untestable(summary)
     out: dict = {}
     if REFERENCE in per:
         r = per[REFERENCE]["final_distance_ratio"]
-        ok = r is not None and 0.8 <= r <= 1.2
-        out["identification_d_circles"] = {"final_distance_ratio": r, "holds": ok, "result": _result(ok, True)}
+        if shape_why is not None:
+            out["identification_d_circles"] = _untestable(shape_why, final_distance_ratio=r)
+        else:
+            ok = r is not None and CIRCLE_BAND[0] <= r <= CIRCLE_BAND[1]
+            out["identification_d_circles"] = {"final_distance_ratio": r, "holds": ok, "testable": True,
+                                               "result": _result(ok, True)}
     for name in SPIRAL_RULES:
         if name in per:
             e = per[name]
             hi = e["final_distance_ci"][1]
             hi = None if hi is None else hi / initial
-            ok = hi is not None and hi < 0.8
+            numbers = {"final_distance_ratio": e["final_distance_ratio"],
+                       "ci_high": _num(hi) if hi is not None else None}
+            key = f"{name.replace('-', '_')}_spirals_in"
+            if shape_why is not None:
+                out[key] = _untestable(shape_why, **numbers)
+                continue
+            ok = hi is not None and hi < SPIRAL_BELOW
             lo = e["final_distance_ci"][0]
-            out[f"{name.replace('-', '_')}_spirals_in"] = {
-                "final_distance_ratio": e["final_distance_ratio"], "ci_high": _num(hi) if hi is not None else None,
-                "holds": ok, "result": _result(ok, lo is not None and lo / initial >= 0.8)}
+            out[key] = numbers | {"holds": ok, "testable": True,
+                                  "result": _result(ok, lo is not None and lo / initial >= SPIRAL_BELOW)}
+    error_why = (f"{REFERENCE} was not among the strategies" if REFERENCE not in per else
+                 _too_few_runs(summary["runs"], reference_comparisons(summary), summary["alpha"]))
     for name in ERROR_CLAIM_RULES:
+        key = f"{name.replace('-', '_')}_beats_identification_d"
         p = _versus_reference(summary, name)
-        if p is not None:
+        if name in per and error_why is not None:
+            out[key] = _untestable(error_why, **({} if p is None else {
+                "median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
+                "wilcoxon_p_holm": p["wilcoxon_p_holm"], "win_rate": p["win_rate"]}))
+        elif p is not None:
             ok = p["verdict"] == "lower"
-            out[f"{name.replace('-', '_')}_beats_identification_d"] = {
+            out[key] = {
                 "median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
                 "wilcoxon_p_holm": p["wilcoxon_p_holm"], "win_rate": p["win_rate"],
-                "holds": ok, "result": _result(ok, p["verdict"] == "higher")}
+                "holds": ok, "testable": True, "result": _result(ok, p["verdict"] == "higher")}
     aware = [(s, _versus_reference(summary, s)) for s in per if per[s]["family"] in AWARE_FAMILIES]
+    if aware and REFERENCE not in per:
+        out["best_30_percent_lower"] = _untestable(error_why, best=None)
     aware = [(s, p) for s, p in aware if p is not None and p["median_ratio"] is not None]
     if aware:
         best, p = min(aware, key=lambda sp: (per[sp[0]]["divergent_runs"], sp[1]["median_ratio"]))
         hi = p["median_ratio_ci"][1]
-        ok = p["verdict"] == "lower" and hi is not None and hi <= 0.70 and per[best]["divergent_runs"] == 0
-        out["best_30_percent_lower"] = {
-            "best": best, "median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
-            "wilcoxon_p_holm": p["wilcoxon_p_holm"], "divergent_runs": per[best]["divergent_runs"],
-            "holds": ok, "result": _result(ok, p["median_ratio"] > 0.70)}
+        numbers = {"best": best, "median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
+                   "wilcoxon_p_holm": p["wilcoxon_p_holm"], "divergent_runs": per[best]["divergent_runs"]}
+        if error_why is not None:
+            out["best_30_percent_lower"] = _untestable(error_why, **numbers)
+        else:
+            ok = p["verdict"] == "lower" and hi is not None and hi <= 0.70 and per[best]["divergent_runs"] == 0
+            out["best_30_percent_lower"] = numbers | {"holds": ok, "testable": True,
+                                                      "result": _result(ok, p["median_ratio"] > 0.70)}
     return out
 
 
@@ -331,16 +415,23 @@ def _fleet_text(vehicles: int) -> str:
             "vehicle's path in paths.csv; initial range: the vehicles' mean). ")
 
 
+def _no_verdict_possible(runs: int, comparisons: int, alpha: float) -> list[str]:
+    """summary.md's warning (lines) that no paired verdict can be significant with ``runs``
+    runs and Holm over ``comparisons`` strategies; [] when one can."""
+    why = _too_few_runs(runs, comparisons, alpha)
+    return [] if why is None else [f"**No verdict below can be significant**: {why}.", ""]
+
+
 def markdown(summary: dict, command: str) -> str:
     """summary.md text."""
     cps = summary["checkpoints"]
     last = cps[-1]
     per = summary["strategies"]
     steps = summary["steps"]
-    baseline = summary.get("baseline", REFERENCE)
+    baseline = summary.get("baseline")
     lines = [f"# Criterion comparison — {summary['scenario']}, {summary['estimator']} estimator", "",
              f"Command: `{command}`", "",
-             (f"{_fleet_text(summary.get('vehicles', 1))}{summary['runs']} runs x {summary['steps']} steps per "
+             (f"{_fleet_text(summary.get('vehicles', 1))}{_runs(summary['runs'])} x {summary['steps']} steps per "
               f"strategy, seed {summary['seed']}, "
               f"trap guard {'on' if summary['guard'] else 'off'} for the uncertainty/posterior/lookahead families "
               f"(identification-* and paper-uncertainty-d are never guarded), "
@@ -365,6 +456,10 @@ def markdown(summary: dict, command: str) -> str:
         for s, e in crashed:
             lines.append(f"- {s}: {e['estimator_exceptions']} run(s), e.g. {e['estimator_exception_examples'][0]}")
     paired = [s for s in per if per[s].get("paired")]
+    if baseline is None:
+        lines += ["", "## No paired comparison", "",
+                  (f"The default baseline, {REFERENCE}, was not among the strategies, so nothing is paired; "
+                   "add it to --strategies or name one of them with --baseline.")]
     if paired:
         levels = summary["accuracy_levels"]
         lvl = [f"{per[paired[0]]['steps_to_accuracy'][str(a)]['level']:.3g} m" for a in levels]
@@ -377,6 +472,7 @@ def markdown(summary: dict, command: str) -> str:
                    f"Verdict: **lower** / **higher** only when the CI excludes 1 *and* p (Holm) < {summary['alpha']}; "
                    "otherwise *not significant*. Steps to reach = median first step from which the error stays at "
                    "or below the level (95 % CI; > steps: not reached by the median run)."), "",
+                  *_no_verdict_possible(summary["runs"], len(paired), summary["alpha"]),
                   "| strategy | " + " | ".join(f"ratio @{c}" for c in cps[:-1]) + f" | ratio @{last} [CI] "
                   f"| difference @{last}, m [CI] | win @{last} [CI] | p (Holm) @{last} | verdict @{last} | "
                   + " | ".join(f"steps to {x} [CI]" for x in lvl) + " |",
@@ -400,11 +496,15 @@ def markdown(summary: dict, command: str) -> str:
                       f"{_steps(st[str(a)]['ci'][1], steps)}]" for a in levels]
             lines.append(f"| {s} | " + " | ".join(cells) + " |")
     lines += oracle_markdown(summary)
-    lines += ["", "## The paper's claims, checked", ""]
+    lines += ["", "## The paper's claims, checked", "",
+              (f"A claim is judged only where this run can refute it: the paired claims need the runs at which "
+               f"the Holm-adjusted exact signed-rank test can reach p < {summary['alpha']:g}, the shape claims at "
+               f"least {min_runs_for_significance(summary['alpha'])} runs and a path of "
+               f"{MIN_SHAPE_PATH:.2f} x the initial range; otherwise **not testable**, with the reason."), ""]
     c = summary["claims"]
 
     def word(x):
-        return f"**{x['result']}**"
+        return f"**{x['result']}**" + (f" ({x['why']})" if x.get("why") else "")
 
     if "identification_d_circles" in c:
         x = c["identification_d_circles"]
@@ -419,12 +519,17 @@ def markdown(summary: dict, command: str) -> str:
                          f"spiral = upper end below 0.8): {word(x)}.")
     for name in ERROR_CLAIM_RULES:
         key = f"{name.replace('-', '_')}_beats_identification_d"
-        if key in c:
+        if key in c and "median_ratio" not in c[key]:
+            lines.append(f"- {name} localises better than identification-d at step {last}: {word(c[key])}.")
+        elif key in c:
             x = c[key]
             lines.append(f"- {name} localises better than identification-d at step {last} (paired median ratio "
                          f"{_ci(x['median_ratio'], x['median_ratio_ci'], 3)}, win rate {_f(x['win_rate'], 2)}, "
                          f"p (Holm) {_p(x['wilcoxon_p_holm'])}): {word(x)}.")
-    if "best_30_percent_lower" in c:
+    if "best_30_percent_lower" in c and c["best_30_percent_lower"].get("best") is None:
+        lines.append(f"- The best uncertainty-aware rule localises at least 30 % better than identification-d at "
+                     f"step {last} with no divergent run: {word(c['best_30_percent_lower'])}.")
+    elif "best_30_percent_lower" in c:
         x = c["best_30_percent_lower"]
         lines.append(f"- The best uncertainty-aware rule localises at least 30 % better than identification-d at "
                      f"step {last} with no divergent run (upper end of the ratio CI at or below 0.70): best is "
@@ -457,12 +562,13 @@ def oracle_markdown(summary: dict) -> list[str]:
     lines: list[str] = []
     last = summary["checkpoints"][-1]
     for name, o in summary.get("oracles", {}).items():
-        lines += _oracle_section(name, o, last, _ORACLE_TEXT[ORACLE_HORIZONS[name]])
+        lines += _oracle_section(name, o, last, _ORACLE_TEXT[ORACLE_HORIZONS[name]], summary["runs"], summary["alpha"])
     return lines
 
 
-def _oracle_section(name: str, o: dict, last: str, horizon: str) -> list[str]:
+def _oracle_section(name: str, o: dict, last: str, horizon: str, runs: int, alpha: float) -> list[str]:
     beaten = [s for s, b in o["info_bound"].items() if b[last]["verdict"] == "lower"]
+    why = _too_few_runs(runs, len(o["info_bound"]), alpha)
     lines = ["", f"## Gap to the oracle ({name})", "",
              (f"{name} knows the true source and plans, {horizon}, the known-position "
               "Fisher information at the truth (D-optimality: it maximises det J, J = Σ g gᵀ/σ_m² over the true "
@@ -477,8 +583,9 @@ def _oracle_section(name: str, o: dict, last: str, horizon: str) -> list[str]:
         ib, er = o["info_bound"][s][last], o["error"][s][last]
         lines.append(f"| {s} | {_ci(ib['median_ratio'], ib['median_ratio_ci'], 3)} | {ib['verdict']} | "
                      f"{_ci(er['median_ratio'], er['median_ratio_ci'], 3)} | {er['verdict']} |")
-    lines += ["", (f"No strategy has a significantly smaller info bound than {name}: "
-                   + ("**holds**." if not beaten else f"**does not hold** ({', '.join(beaten)})."))]
+    verdict_text = (f"**not testable** ({why})." if why is not None else "**holds**." if not beaten
+                    else f"**does not hold** ({', '.join(beaten)}).")
+    lines += ["", f"No strategy has a significantly smaller info bound than {name}: {verdict_text}"]
     return lines
 
 
@@ -488,10 +595,10 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
     first = summaries[0]
     last = first["checkpoints"][-1]
     seeds = [s["seed"] for s in summaries]
-    baseline = first.get("baseline", REFERENCE)
+    baseline = first.get("baseline") or "no baseline (none run)"
     lines = [f"# Criterion comparison on {len(seeds)} seeds — {first['scenario']}, {first['estimator']} estimator", "",
              f"Command: `{command}`", "",
-             (f"{first['runs']} runs x {first['steps']} steps per strategy and seed; seeds {', '.join(map(str, seeds))} "
+             (f"{_runs(first['runs'])} x {first['steps']} steps per strategy and seed; seeds {', '.join(map(str, seeds))} "
               f"(one directory each, with its own summary.md). Step {last}. Brackets: the within-seed bootstrap "
               f"95 % CI; 'spread' = the largest over the smallest median across seeds. Ratio: the paired median "
               f"per-run error ratio to {baseline}; verdicts as in each summary.md (CI excludes 1 and "

@@ -11,6 +11,8 @@ so two strategies are compared *paired*, run by run:
   :data:`EXACT_MAX` non-zero pairs, else the normal approximation with the tie-corrected
   variance (no continuity correction; scipy.stats.wilcoxon's defaults);
 - :func:`holm`: Holm's step-down adjustment of p-values (family-wise error control);
+- :func:`min_runs_for_significance`: the fewest pairs at which the exact signed-rank test,
+  Holm-adjusted over m comparisons, can reach p < alpha at all (6 for one test at 5 %);
 - :func:`steps_to_accuracy`: per run, the first step from which the error stays at or below
   a level to the end of the run;
 - :func:`nees_test`: the chi-square test of an estimator's consistency over runs (the sum of
@@ -117,6 +119,28 @@ def holm(pvalues) -> list[float]:
         running = max(running, min(1.0, (m - rank) * p[i]))
         adj[i] = running
     return [float(v) for v in adj]
+
+
+def smallest_signed_rank_p(n: int) -> float:
+    """The smallest two-sided p-value the exact signed-rank test can give on ``n`` non-zero
+    pairs without ties (every sign alike: 2 P(W+ = 0) = 2^(1-n)); 1 for n = 0."""
+    if n <= 0:
+        return 1.0
+    return min(1.0, 2.0 * float(_signed_rank_null(n)[0]))
+
+
+def min_runs_for_significance(alpha: float = 0.05, comparisons: int = 1) -> int:
+    """The fewest runs (pairs) at which a paired verdict can be significant at all: the
+    smallest n with ``comparisons`` x :func:`smallest_signed_rank_p` (n) < ``alpha`` (Holm's
+    adjusted p of the most significant of m comparisons is m p). 6 for one test at 5 %;
+    fewer runs cannot refute anything, whatever the data."""
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"min_runs_for_significance: alpha must be in (0, 1), got {alpha!r}")
+    m = max(1, int(comparisons))
+    n = 1
+    while m * smallest_signed_rank_p(n) >= alpha:
+        n += 1
+    return n
 
 
 def paired_ratio(errors, baseline) -> np.ndarray:
@@ -239,5 +263,5 @@ def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
     return out
 
 
-__all__ = ["BOOTSTRAP", "EXACT_MAX", "bootstrap_ci", "chi2_even_quantile", "chi2_even_sf", "holm", "nees_test",
-           "paired_comparison", "paired_ratio", "steps_to_accuracy", "verdict", "wilcoxon_signed_rank"]
+__all__ = ["BOOTSTRAP", "EXACT_MAX", "bootstrap_ci", "chi2_even_quantile", "chi2_even_sf", "holm", "min_runs_for_significance", "nees_test",
+           "paired_comparison", "paired_ratio", "smallest_signed_rank_p", "steps_to_accuracy", "verdict", "wilcoxon_signed_rank"]
