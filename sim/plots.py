@@ -7,7 +7,9 @@ One map convention for every plan view, as a map: east (world y) to the right, n
   vehicle's, for a fleet), the median-error run in black; every panel shows the source and
   the start(s);
 - ``error.png`` (paper Fig. 1b): source error against step, small multiples by family,
-  each panel with the baseline's median and inter-quartile band and the oracle's median;
+  each panel with the baseline's median and inter-quartile band and the oracle's median
+  (a run without an estimate ranks as the worst error; where a quantile falls on such
+  runs it is unobservable and the line has a gap);
 - ``paired.png``: the per-run error ratio to the baseline at each checkpoint (median with
   its paired bootstrap 95 % CI), filled where the difference is significant;
 - ``difference.png``: the same for the per-run error difference, m;
@@ -25,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robustloc.sim.stats import worst_case_percentile
 from robustloc.sim.strategies import family
 
 _FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens",
@@ -189,9 +192,9 @@ def error_figure(config, data, summary, command=None):
     col = colours(config.strategies)
 
     def band(err):
-        e = np.where(np.isfinite(err), err, np.inf)
-        med = np.median(e, axis=0)
-        q1, q3 = np.percentile(e, [25, 75], axis=0)
+        # a run without an estimate ranks as the worst; a quartile that falls on such runs is
+        # unobservable at that step and drawn as a gap
+        med, q1, q3 = worst_case_percentile(err, [50, 25, 75], axis=0)
         return _finite_or_nan(med), _finite_or_nan(q1), _finite_or_nan(q3)
 
     base = band(data[baseline]["error"]) if baseline in data else None
@@ -337,7 +340,7 @@ def crlb_figure(config, data, summary, command=None):
         crlb = data[s]["crlb"]
         err = data[s]["error"]
         c, ls = col[s]
-        med = np.median(np.where(np.isfinite(crlb), crlb, np.inf), axis=0)
+        med = worst_case_percentile(crlb, 50, axis=0)
         a1.plot(steps, _finite_or_nan(med), color=c, ls=ls, lw=1.6, label=s)
         ok = np.isfinite(crlb) & np.isfinite(err)
         with np.errstate(invalid="ignore", divide="ignore"):

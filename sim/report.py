@@ -32,7 +32,7 @@ import numpy as np
 from robustloc.graphs.planner import kernel_loaded
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
 from robustloc.sim.stats import (bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
-                                 paired_comparison, steps_to_accuracy, verdict)
+                                 paired_comparison, steps_to_accuracy, verdict, worst_case_percentile)
 from robustloc.sim.strategies import family
 
 CHI2_2_95 = chi2_even_quantile(0.95, 2)   # 95 % quantile of chi^2 with 2 dof, 5.99
@@ -57,7 +57,7 @@ def checkpoints(steps: int) -> tuple[int, int, int]:
 
 
 def _p95(x, axis=None):
-    return np.percentile(x, 95, axis=axis)
+    return worst_case_percentile(x, 95, axis=0 if axis is None else axis)
 
 
 def _num(v):
@@ -133,7 +133,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
             entry["median_error_ci"][key] = [_num(v) for v in bootstrap_ci(e_worst, np.median, rng)]
             entry["mean_error"][key] = _num(np.mean(e_fin)) if e_fin.size else None
             entry["mean_error_ci"][key] = [_num(v) for v in bootstrap_ci(e_fin, np.mean, rng)]
-            entry["p95_error"][key] = _num(np.percentile(e_worst, 95))
+            entry["p95_error"][key] = _num(_p95(e_worst))
             entry["p95_error_ci"][key] = [_num(v) for v in bootstrap_ci(e_worst, _p95, rng)]
             entry["missing_estimates"][key] = int(missing.sum())
         last = err[:, -1]

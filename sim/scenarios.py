@@ -26,6 +26,11 @@ TOML keys (all optional, defaults = paper-2016)::
       {start = [1.0, 1.0], start_heading_deg = 180.0},   # start_heading_deg optional, 0
     ]
 
+The numeric keys' ranges are :data:`NUMERIC_KEYS` (step > 0 m, step_rel_bound in [0, 1),
+heading_bound_deg in [0, 180], bearing_bound_deg in (0, 180], bearing_dof > 2, outlier_rate
+in [0, 1), model_sigma >= 0 m, start_heading_deg in [-360, 360]); a value outside is a
+ConfigError naming the key and the unit written.
+
 Vehicle 1 starts at ``start`` / ``start_heading_deg``; each entry of ``vehicles`` adds the
 next vehicle (2, 3, ...) with its own start (m, finite, off the source) and heading, so a
 file without ``vehicles`` is a one-robot scenario. ``robustloc sim
@@ -53,6 +58,40 @@ from robustloc.scenario_files import TRUTH_KEYS, read_scenario_file, scenario_pa
 
 #: most vehicles a scenario may have (vehicle 1 and MAX_VEHICLES - 1 entries of ``vehicles``)
 MAX_VEHICLES = 16
+
+
+#: every numeric scenario key with its range, in the unit the file uses: (low, low allowed,
+#: high, high allowed, unit). A relative step error of 1 or more could stop or reverse a
+#: step; bounds and headings past a full turn say nothing more.
+NUMERIC_KEYS: dict[str, tuple[float, bool, float, bool, str]] = {
+    "step": (0.0, False, math.inf, False, "m"),
+    "step_rel_bound": (0.0, True, 1.0, False, ""),
+    "heading_bound_deg": (0.0, True, 180.0, True, "deg"),
+    "bearing_bound_deg": (0.0, False, 180.0, True, "deg"),
+    "bearing_dof": (2.0, False, math.inf, False, ""),
+    "outlier_rate": (0.0, True, 1.0, False, ""),
+    "model_sigma": (0.0, True, math.inf, False, "m"),
+    "start_heading_deg": (-360.0, True, 360.0, True, "deg"),
+}
+
+
+def _range_text(lo: float, lo_ok: bool, hi: float, hi_ok: bool, unit: str) -> str:
+    unit = f" {unit}" if unit else ""
+    if math.isinf(hi):
+        return f"a finite number {'>=' if lo_ok else '>'} {lo:g}{unit}"
+    return f"in {'[' if lo_ok else '('}{lo:g}, {hi:g}{']' if hi_ok else ')'}{unit}"
+
+
+def check_numeric_keys(values, where: str) -> None:
+    """ConfigError ``"<where>: <key> must be in (0, 180] deg, got 400"`` for the first numeric
+    scenario key of ``values`` (a mapping) outside :data:`NUMERIC_KEYS`; keys absent are fine."""
+    for key, (lo, lo_ok, hi, hi_ok, unit) in NUMERIC_KEYS.items():
+        if key not in values:
+            continue
+        v = values[key]
+        ok = (_finite_number(v) and (v >= lo if lo_ok else v > lo) and (v <= hi if hi_ok else v < hi))
+        if not ok:
+            raise ConfigError(f"{where}: {key} must be {_range_text(lo, lo_ok, hi, hi_ok, unit)}, got {v!r}")
 
 
 def _finite_pair(v) -> bool:
@@ -85,6 +124,7 @@ class Scenario(MissionModel):
     vehicles: tuple[VehicleStart, ...] = ()
 
     def __post_init__(self) -> None:
+        check_numeric_keys({k: getattr(self, k) for k in NUMERIC_KEYS}, f"scenario {self.name!r}")
         super().__post_init__()
         for name in ("source", "start"):
             v = getattr(self, name)
@@ -120,9 +160,7 @@ class Scenario(MissionModel):
                                   f"got {v!r}")
             if not _finite_pair(v.start):
                 raise ConfigError(f"{where}: vehicle {n}: start must be two finite numbers, got {v.start!r}")
-            if not _finite_number(v.start_heading_deg):
-                raise ConfigError(f"{where}: vehicle {n}: start_heading_deg must be a finite number, "
-                                  f"got {v.start_heading_deg!r}")
+            check_numeric_keys({"start_heading_deg": v.start_heading_deg}, f"{where}: vehicle {n}")
             start = (float(v.start[0]), float(v.start[1]))
             if math.dist(self.source, start) == 0.0:
                 raise ConfigError(f"{where}: vehicle {n}: start must differ from source")
@@ -271,6 +309,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     if path is None:
         return PRESETS[str(name_or_path)]
     data = read_scenario_file(path)
+    check_numeric_keys(data, f"scenario file {path}")
     mission = MissionModel.from_mapping(data, path.stem, where=f"scenario file {path}", ignore=TRUTH_KEYS)
     truth = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items() if k in TRUTH_KEYS}
     try:

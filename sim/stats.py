@@ -121,6 +121,28 @@ def holm(pvalues) -> list[float]:
     return [float(v) for v in adj]
 
 
+def worst_case_percentile(values, q, axis: int = 0) -> np.ndarray:
+    """Percentiles ``q`` (0..100, scalar or sequence) of ``values`` along ``axis`` with a
+    missing value (nan, or inf: no estimate) ranked as the worst, linear interpolation
+    between order statistics: inf where the percentile falls on or between missing values
+    (the quantity is unobservable there), the usual value elsewhere. Shape: ``q``'s, then the
+    other axes (as ``np.percentile``)."""
+    a = np.moveaxis(np.asarray(values, dtype=float), axis, 0)
+    a = np.sort(np.where(np.isnan(a), np.inf, a), axis=0)       # inf (missing) last
+    n = a.shape[0]
+    if n == 0:
+        raise ValueError("worst_case_percentile: no values")
+    pos = np.asarray(q, dtype=float) / 100.0 * (n - 1)
+    lo = np.floor(pos).astype(int)
+    hi = np.minimum(lo + 1, n - 1)
+    w = (pos - lo).reshape(pos.shape + (1,) * (a.ndim - 1))
+    v_lo, v_hi = a[lo], a[hi]
+    missing = np.isinf(v_lo) | (np.isinf(v_hi) & (w > 0))
+    with np.errstate(invalid="ignore"):           # inf - inf where missing: replaced below
+        out = np.where(w > 0, v_lo + (v_hi - v_lo) * w, v_lo)
+    return np.where(missing, np.inf, out)
+
+
 def smallest_signed_rank_p(n: int) -> float:
     """The smallest two-sided p-value the exact signed-rank test can give on ``n`` non-zero
     pairs without ties (every sign alike: 2 P(W+ = 0) = 2^(1-n)); 1 for n = 0."""
@@ -263,5 +285,7 @@ def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
     return out
 
 
-__all__ = ["BOOTSTRAP", "EXACT_MAX", "bootstrap_ci", "chi2_even_quantile", "chi2_even_sf", "holm", "min_runs_for_significance", "nees_test",
-           "paired_comparison", "paired_ratio", "smallest_signed_rank_p", "steps_to_accuracy", "verdict", "wilcoxon_signed_rank"]
+__all__ = ["BOOTSTRAP", "EXACT_MAX", "bootstrap_ci", "chi2_even_quantile", "chi2_even_sf", "holm",
+           "min_runs_for_significance", "nees_test", "paired_comparison", "paired_ratio", "smallest_signed_rank_p",
+           "steps_to_accuracy", "verdict", "wilcoxon_signed_rank",
+           "worst_case_percentile"]

@@ -210,7 +210,7 @@ def _claims_on(ratio_of_run, runs=60, seed=0):
                "divergent_runs": 0} for s in data}
     per["uncertainty-d"]["paired"] = block["uncertainty-d"]
     summary = {"checkpoints": ["1", "2", "3"], "initial_range": 1.0, "baseline": "identification-d",
-               "strategies": per}
+               "strategies": per, "runs": runs, "steps": 120, "step": 0.01, "path_length": 1.2, "alpha": 0.05}
     return claims(summary)
 
 
@@ -300,7 +300,10 @@ def test_compare_console_line_names_the_claim_it_judges(tmp_path, capsys):
     line = capsys.readouterr().out.splitlines()[-1]
     claim = json.loads((out / "summary.json").read_text())["claims"]["best_30_percent_lower"]
     assert line.startswith("best uncertainty-aware rule: posterior-d")
-    assert line.endswith(f"; at least 30 % lower (CI upper end <= 0.70, no divergent run): {claim['result']}")
+    # two runs cannot refute it: the line says so, with the reason
+    assert claim["result"] == "not testable" and claim["holds"] is None
+    assert line.endswith(f"; at least 30 % lower (CI upper end <= 0.70, no divergent run): not testable "
+                         f"({claim['why']})")
 
 
 def test_seeds_side_by_side(tmp_path, capsys):
