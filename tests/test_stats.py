@@ -140,3 +140,37 @@ def test_nees_test_counts_runs_without_a_covariance_and_gives_the_band():
     assert lo == pytest.approx(chi2_even_quantile(0.025, 4) / 2) and hi == pytest.approx(chi2_even_quantile(0.975, 4) / 2)
     assert t["verdict"] == "consistent" and lo < 2.0 < hi
     assert nees_test([np.nan])["verdict"] == "no estimate"
+
+
+def test_fewest_runs_for_a_significant_signed_rank_test():
+    from robustloc.sim.stats import min_runs_for_significance, smallest_signed_rank_p
+
+    # every sign alike is the most extreme pattern: 2 / 2^n; at 5 n = 6 is the first below
+    assert [smallest_signed_rank_p(n) for n in (1, 5, 6)] == [1.0, 0.0625, 0.03125]
+    assert min_runs_for_significance(0.05) == 6
+    # the test itself agrees: all six (five) pairs one way give p below (above) 0.05
+    assert wilcoxon_signed_rank(-np.arange(1.0, 7.0))["p"] < 0.05 < wilcoxon_signed_rank(-np.arange(1.0, 6.0))["p"]
+    # Holm over m comparisons multiplies the smallest p by m: 18 strategies need 10 runs
+    assert min_runs_for_significance(0.05, 18) == 10
+    assert holm([smallest_signed_rank_p(10)] + [1.0] * 17)[0] < 0.05 <= holm([smallest_signed_rank_p(9)] + [1.0] * 17)[0]
+    with pytest.raises(ValueError):
+        min_runs_for_significance(0.0)
+
+
+def test_worst_case_percentile_ranks_a_missing_estimate_worst_without_warnings():
+    import warnings
+
+    from robustloc.sim.stats import worst_case_percentile
+
+    x = np.random.default_rng(3).lognormal(size=(9, 4))
+    assert np.allclose(worst_case_percentile(x, [5, 25, 50, 95], axis=0), np.percentile(x, [5, 25, 50, 95], axis=0))
+    assert np.allclose(worst_case_percentile(x, 50, axis=1), np.median(x, axis=1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # 1, 2, 3, missing: the quartiles between finite values are interpolated, those that touch
+        # the missing run are unobservable (inf); an order statistic hit exactly is itself
+        assert worst_case_percentile([1.0, 2.0, 3.0, np.inf], [25, 50, 75, 100]).tolist() == [1.75, 2.5, math.inf,
+                                                                                                 math.inf]
+        assert worst_case_percentile([1.0, 2.0, np.nan], [50, 75]).tolist() == [2.0, math.inf]
+        cols = worst_case_percentile(np.array([[1.0, np.inf], [2.0, np.inf], [np.inf, np.inf]]), [25, 75])
+        assert cols.tolist() == [[1.5, math.inf], [math.inf, math.inf]]

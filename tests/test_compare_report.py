@@ -1,0 +1,191 @@
+"""The comparison's summary judges a claim only where the run can refute it; the baseline is
+one of the strategies or none; --quiet; figures over missing estimates; scenario key errors."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+from robustloc.cli import main as cli_main
+from robustloc.errors import ConfigError
+from robustloc.sim.compare import compare
+from robustloc.sim.report import MIN_SHAPE_PATH, claims, paired_block
+from robustloc.sim.scenarios import NUMERIC_KEYS, load_scenario
+
+
+def _summary(runs=60, path_length=1.2, circle_ratio=0.95, spiral_ci=(0.4, 0.6), strategies=2, ratio=0.5, seed=0):
+    """A summary as report.summarise writes it, on synthetic errors: identification-d lognormal,
+    uncertainty-d (and strategies - 2 more) = that x ``ratio`` in every run."""
+    rng = np.random.default_rng(seed)
+    base = rng.lognormal(math.log(0.018), 0.5, (runs, 3))
+    data = {"identification-d": {"error": base}, "uncertainty-d": {"error": base * ratio}}
+    for i in range(strategies - 2):
+        data[f"straight-{i}"] = {"error": base * rng.lognormal(0.0, 0.3, (runs, 3))}
+    block = paired_block(data, tuple(data), "identification-d", (1, 2, 3), np.random.default_rng(1))
+    per = {s: {"family": s.partition("-")[0], "final_distance_ratio": circle_ratio, "final_distance_ci": list(spiral_ci),
+               "divergent_runs": 0} for s in data}
+    for s, b in block.items():
+        per[s]["paired"] = b
+    return {"checkpoints": ["1", "2", "3"], "initial_range": 1.0, "baseline": "identification-d", "strategies": per,
+            "runs": runs, "steps": round(path_length / 0.01), "step": 0.01, "path_length": path_length, "alpha": 0.05}
+
+
+def test_shape_claims_need_six_runs_and_a_path_that_could_leave_the_circle():
+    ok = claims(_summary(runs=6))
+    assert ok["identification_d_circles"]["result"] == "holds"
+    assert claims(_summary(runs=6, circle_ratio=1.5))["identification_d_circles"]["result"] == "does not hold"
+    for c in (claims(_summary(runs=5)), claims(_summary(path_length=0.6))):
+        x = c["identification_d_circles"]
+        assert x["result"] == "not testable" and x["holds"] is None and x["why"]
+    assert "fewer than 6" in claims(_summary(runs=5))["identification_d_circles"]["why"]
+    assert "shorter than 0.66" in claims(_summary(path_length=0.6))["identification_d_circles"]["why"]
+    # the criterion: a tangent straight line of MIN_SHAPE_PATH ends exactly at the band's edge
+    assert math.hypot(1.0, MIN_SHAPE_PATH) == pytest.approx(1.2)
+
+
+def test_error_claims_need_the_runs_at_which_holm_can_reach_five_percent():
+    # every run 50 % lower: with 8 runs and Holm over 2 strategies the test can and does say so,
+    # over 11 it cannot (smallest adjusted p 11 x 2/256 > 0.05): not testable, not "not significant"
+    few = claims(_summary(runs=8, strategies=3))["uncertainty_d_beats_identification_d"]
+    assert few["result"] == "holds" and few["wilcoxon_p_holm"] < 0.05
+    many = claims(_summary(runs=8, strategies=12))["uncertainty_d_beats_identification_d"]
+    assert many["result"] == "not testable" and "Holm-adjusted over 11" in many["why"]
+    assert many["wilcoxon_p_holm"] >= 0.05
+    assert claims(_summary(runs=10, strategies=12))["uncertainty_d_beats_identification_d"]["result"] == "holds"
+
+
+def test_a_three_step_run_judges_no_claim(tmp_path):
+    assert cli_main(["compare", "--runs", "1", "--steps", "3", "--strategies", "identification-d", "--no-figures",
+                     "--quiet", "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "summary.md").read_text()
+    assert "identification-d circles the source" in md and "**not testable**" in md
+    assert "**holds**" not in md and "**does not hold**" not in md
+    assert "1 run x 3 steps" in md and "1 runs" not in md
+    c = json.loads((tmp_path / "summary.json").read_text())["claims"]["identification_d_circles"]
+    assert c["result"] == "not testable" and c["holds"] is None
+
+
+def test_oracle_claim_is_not_testable_with_three_runs(tmp_path):
+    res = compare("paper-2016", runs=3, steps=4, strategies="identification-d,oracle-d", out=tmp_path, figures=False)
+    md = (tmp_path / "summary.md").read_text()
+    assert "smaller info bound than oracle-d: **not testable** (3 runs, fewer than 6" in md
+    assert res.summary["baseline"] == "identification-d"
+
+
+def test_a_baseline_not_among_the_strategies_is_refused_before_any_run(tmp_path, capsys):
+    out = tmp_path / "never"
+    with pytest.raises(ConfigError, match="baseline posterior-d is not among the strategies"):
+        compare("paper-2016", runs=1, steps=3, strategies="identification-d", baseline="posterior-d", out=out)
+    assert cli_main(["compare", "--runs", "1", "--steps", "3", "--strategies", "posterior-d,lookahead-d",
+                     "--baseline", "identification-d", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "not among the strategies" in err and "\n" not in err
+    assert not out.exists()
+
+
+def test_without_the_default_baseline_nothing_is_paired_and_the_summary_says_so(tmp_path):
+    res = compare("paper-2016", runs=1, steps=3, strategies="posterior-d", out=tmp_path, figures=False)
+    assert res.summary["baseline"] is None
+    assert json.loads((tmp_path / "summary.json").read_text())["baseline"] is None
+    md = (tmp_path / "summary.md").read_text()
+    assert "## No paired comparison" in md and "--baseline" in md and "Paired against" not in md
+
+
+def test_seed_and_seeds_together_are_refused(tmp_path, capsys):
+    out = tmp_path / "never"
+    assert cli_main(["compare", "--seeds", "0,1", "--seed", "5", "--runs", "1", "--steps", "3", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "--seed and --seeds" in err and "\n" not in err
+    assert not out.exists()
+
+
+def _compare_stderr(tmp_path, *flags) -> str:
+    scenario = tmp_path / "outliers.toml"
+    scenario.write_text("outlier_rate = 0.6\n")
+    cmd = [sys.executable, "-m", "robustloc.cli", "compare", "--scenario", str(scenario), "--runs", "2", "--steps",
+           "40", "--strategies", "posterior-d", "--no-figures", "--out", str(tmp_path / "out"), *flags]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stderr
+
+
+def test_quiet_keeps_estimator_warnings_off_stderr_in_workers_too(tmp_path):
+    # the scenario makes the estimator's gate warn (shown without --quiet) ...
+    assert "WARNING robustloc.graphs.estimator" in _compare_stderr(tmp_path)
+    # ... and --quiet keeps them off stderr, in process and in spawned workers
+    assert "WARNING" not in _compare_stderr(tmp_path, "--quiet")
+    assert "WARNING" not in _compare_stderr(tmp_path, "--quiet", "--jobs", "2")
+
+
+def test_project_log_level_lets_errors_through(caplog):
+    from robustloc.sim.compare import _worker_init, project_log_level
+
+    log = logging.getLogger("robustloc.sim.somewhere")
+    with caplog.at_level(logging.DEBUG), project_log_level(logging.ERROR):
+        log.warning("hidden")
+        log.error("shown")
+    assert [r.getMessage() for r in caplog.records] == ["shown"]
+    assert logging.getLogger("robustloc").level == logging.NOTSET        # restored
+    try:
+        _worker_init(logging.ERROR)
+        assert logging.getLogger("robustloc").getEffectiveLevel() == logging.ERROR
+    finally:
+        logging.getLogger("robustloc").setLevel(logging.NOTSET)
+
+
+def test_error_figure_over_missing_estimates_warns_nothing_and_draws_gaps():
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.compare import CompareConfig
+    from robustloc.sim.plots import error_figure
+
+    config = CompareConfig(scenario=load_scenario("paper-2016"), strategies=("identification-d", "posterior-d"),
+                           runs=3, steps=5)
+    err = np.array([[np.inf, 0.3, 0.2, 0.1, 0.05], [np.inf, np.inf, 0.2, 0.1, 0.05], [0.5, 0.4, 0.3, 0.2, 0.1]])
+    data = {s: {"error": err.copy()} for s in config.strategies}
+    summary = {"baseline": "identification-d", "checkpoints": ["2", "3", "5"],
+               "strategies": {s: {"median_error": {"5": 0.05}} for s in config.strategies}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fig = error_figure(config, data, summary)
+    try:
+        line = next(ln for ln in fig.axes[0].get_lines() if "baseline" in str(ln.get_label()))
+        y = np.asarray(line.get_ydata(), dtype=float)
+        # step 1: two of three runs have no estimate, the median is unobservable (a gap); step 2:
+        # one of three, the median is the middle run's 0.4; then the ordinary median
+        assert math.isnan(y[0]) and y[1:].tolist() == [0.4, 0.2, 0.1, 0.05]
+    finally:
+        plt.close(fig)
+
+
+BAD_VALUES = {"step": 0, "step_rel_bound": 1.5, "heading_bound_deg": 400, "bearing_bound_deg": 400,
+              "bearing_dof": 2, "outlier_rate": 1, "model_sigma": -1, "start_heading_deg": 1e308}
+
+
+@pytest.mark.parametrize("key", list(NUMERIC_KEYS))
+def test_every_numeric_scenario_key_is_checked_in_the_unit_written(tmp_path, key):
+    lo, lo_ok, hi, hi_ok, unit = NUMERIC_KEYS[key]
+    extra = 'bearing_noise = "student-t"\n' if key == "bearing_dof" else ""
+    path = tmp_path / "s.toml"
+    path.write_text(f"{key} = {BAD_VALUES[key]!r}\n{extra}")
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(path)
+    text = str(exc.value)
+    assert f"scenario file {path}: {key} must be" in text and f"got {BAD_VALUES[key]!r}" in text
+    assert (unit in text) and "BearingNoise" not in text and "EstimatorConfig" not in text and "\n" not in text
+    # the edges the range allows load
+    for edge in [v for v, ok in ((lo, lo_ok), (hi, hi_ok)) if ok and math.isfinite(v)]:
+        path.write_text(f"{key} = {edge!r}\n{extra}")
+        assert getattr(load_scenario(path), key) == edge
+
+
+def test_a_scenario_built_in_code_names_the_key_too():
+    with pytest.raises(ConfigError, match=r"scenario 'paper-2016': bearing_bound_deg must be in \(0, 180\] deg, got 0"):
+        load_scenario("paper-2016").with_(bearing_bound_deg=0)
