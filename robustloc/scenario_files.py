@@ -3,11 +3,14 @@
 A scenario file holds a mission model's keys (graphs.mission.MissionModel: step, error
 models, sensor frame) and the truth's (:data:`TRUTH_KEYS`). The service reads only the
 mission model (:func:`load_mission`); the simulator adds the truth
-(``sim.scenarios.load_scenario``). Keys are listed in ``sim/scenarios.py``'s docstring.
+(``sim.scenarios.load_scenario``). Keys are listed in ``sim/scenarios.py``'s docstring; the
+numeric ones' ranges, in the unit the file uses, are :data:`NUMERIC_KEYS`, checked by both
+readers before the mission model sees a value (:func:`check_numeric_keys`).
 """
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 
@@ -16,6 +19,41 @@ from robustloc.graphs.mission import MISSIONS, MissionModel
 
 #: a scenario file's keys that describe the truth (and the run length): never the service's
 TRUTH_KEYS = ("source", "start", "start_heading_deg", "steps", "vehicles")
+
+
+#: every numeric scenario key with its range, in the unit the file uses: (low, low allowed,
+#: high, high allowed, unit). A relative step error of 1 or more could stop or reverse a
+#: step; bounds and headings past a full turn say nothing more.
+NUMERIC_KEYS: dict[str, tuple[float, bool, float, bool, str]] = {
+    "step": (0.0, False, math.inf, False, "m"),
+    "step_rel_bound": (0.0, True, 1.0, False, ""),
+    "heading_bound_deg": (0.0, True, 180.0, True, "deg"),
+    "bearing_bound_deg": (0.0, False, 180.0, True, "deg"),
+    "bearing_dof": (2.0, False, math.inf, False, ""),
+    "outlier_rate": (0.0, True, 1.0, False, ""),
+    "model_sigma": (0.0, True, math.inf, False, "m"),
+    "start_heading_deg": (-360.0, True, 360.0, True, "deg"),
+}
+
+
+def _range_text(lo: float, lo_ok: bool, hi: float, hi_ok: bool, unit: str) -> str:
+    unit = f" {unit}" if unit else ""
+    if math.isinf(hi):
+        return f"a finite number {'>=' if lo_ok else '>'} {lo:g}{unit}"
+    return f"in {'[' if lo_ok else '('}{lo:g}, {hi:g}{']' if hi_ok else ')'}{unit}"
+
+
+def check_numeric_keys(values, where: str) -> None:
+    """ConfigError ``"<where>: <key> must be in (0, 180] deg, got 400"`` for the first numeric
+    scenario key of ``values`` (a mapping) outside :data:`NUMERIC_KEYS`; keys absent are fine."""
+    for key, (lo, lo_ok, hi, hi_ok, unit) in NUMERIC_KEYS.items():
+        if key not in values:
+            continue
+        v = values[key]
+        finite = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        ok = (finite and (v >= lo if lo_ok else v > lo) and (v <= hi if hi_ok else v < hi))
+        if not ok:
+            raise ConfigError(f"{where}: {key} must be {_range_text(lo, lo_ok, hi, hi_ok, unit)}, got {v!r}")
 
 
 def read_scenario_file(path: str | Path) -> dict:
@@ -47,5 +85,6 @@ def load_mission(name_or_path: str | Path) -> MissionModel:
     path = scenario_path(name_or_path, MISSIONS)
     if path is None:
         return MISSIONS[str(name_or_path)]
-    return MissionModel.from_mapping(read_scenario_file(path), path.stem, where=f"scenario file {path}",
-                                     ignore=TRUTH_KEYS)
+    data = read_scenario_file(path)
+    check_numeric_keys({k: v for k, v in data.items() if k not in TRUTH_KEYS}, f"scenario file {path}")
+    return MissionModel.from_mapping(data, path.stem, where=f"scenario file {path}", ignore=TRUTH_KEYS)

@@ -26,8 +26,8 @@ TOML keys (all optional, defaults = paper-2016)::
       {start = [1.0, 1.0], start_heading_deg = 180.0},   # start_heading_deg optional, 0
     ]
 
-The numeric keys' ranges are :data:`NUMERIC_KEYS` (step > 0 m, step_rel_bound in [0, 1),
-heading_bound_deg in [0, 180], bearing_bound_deg in (0, 180], bearing_dof > 2, outlier_rate
+The numeric keys' ranges are ``robustloc.scenario_files.NUMERIC_KEYS`` (step > 0 m,
+step_rel_bound in [0, 1), heading_bound_deg in [0, 180], bearing_bound_deg in (0, 180], bearing_dof > 2, outlier_rate
 in [0, 1), model_sigma >= 0 m, start_heading_deg in [-360, 360]); a value outside is a
 ConfigError naming the key and the unit written.
 
@@ -54,44 +54,10 @@ import numpy as np
 
 from robustloc.errors import ConfigError
 from robustloc.graphs.mission import MISSIONS, MissionModel
-from robustloc.scenario_files import TRUTH_KEYS, read_scenario_file, scenario_path
+from robustloc.scenario_files import NUMERIC_KEYS, TRUTH_KEYS, check_numeric_keys, read_scenario_file, scenario_path
 
 #: most vehicles a scenario may have (vehicle 1 and MAX_VEHICLES - 1 entries of ``vehicles``)
 MAX_VEHICLES = 16
-
-
-#: every numeric scenario key with its range, in the unit the file uses: (low, low allowed,
-#: high, high allowed, unit). A relative step error of 1 or more could stop or reverse a
-#: step; bounds and headings past a full turn say nothing more.
-NUMERIC_KEYS: dict[str, tuple[float, bool, float, bool, str]] = {
-    "step": (0.0, False, math.inf, False, "m"),
-    "step_rel_bound": (0.0, True, 1.0, False, ""),
-    "heading_bound_deg": (0.0, True, 180.0, True, "deg"),
-    "bearing_bound_deg": (0.0, False, 180.0, True, "deg"),
-    "bearing_dof": (2.0, False, math.inf, False, ""),
-    "outlier_rate": (0.0, True, 1.0, False, ""),
-    "model_sigma": (0.0, True, math.inf, False, "m"),
-    "start_heading_deg": (-360.0, True, 360.0, True, "deg"),
-}
-
-
-def _range_text(lo: float, lo_ok: bool, hi: float, hi_ok: bool, unit: str) -> str:
-    unit = f" {unit}" if unit else ""
-    if math.isinf(hi):
-        return f"a finite number {'>=' if lo_ok else '>'} {lo:g}{unit}"
-    return f"in {'[' if lo_ok else '('}{lo:g}, {hi:g}{']' if hi_ok else ')'}{unit}"
-
-
-def check_numeric_keys(values, where: str) -> None:
-    """ConfigError ``"<where>: <key> must be in (0, 180] deg, got 400"`` for the first numeric
-    scenario key of ``values`` (a mapping) outside :data:`NUMERIC_KEYS`; keys absent are fine."""
-    for key, (lo, lo_ok, hi, hi_ok, unit) in NUMERIC_KEYS.items():
-        if key not in values:
-            continue
-        v = values[key]
-        ok = (_finite_number(v) and (v >= lo if lo_ok else v > lo) and (v <= hi if hi_ok else v < hi))
-        if not ok:
-            raise ConfigError(f"{where}: {key} must be {_range_text(lo, lo_ok, hi, hi_ok, unit)}, got {v!r}")
 
 
 def _finite_pair(v) -> bool:

@@ -17,7 +17,8 @@ from robustloc.cli import main as cli_main
 from robustloc.errors import ConfigError
 from robustloc.sim.compare import compare
 from robustloc.sim.report import MIN_SHAPE_PATH, claims, paired_block
-from robustloc.sim.scenarios import NUMERIC_KEYS, load_scenario
+from robustloc.scenario_files import NUMERIC_KEYS, TRUTH_KEYS, load_mission
+from robustloc.sim.scenarios import load_scenario
 
 
 def _summary(runs=60, path_length=1.2, circle_ratio=0.95, spiral_ci=(0.4, 0.6), strategies=2, ratio=0.5, seed=0):
@@ -180,6 +181,12 @@ def test_every_numeric_scenario_key_is_checked_in_the_unit_written(tmp_path, key
     text = str(exc.value)
     assert f"scenario file {path}: {key} must be" in text and f"got {BAD_VALUES[key]!r}" in text
     assert (unit in text) and "BearingNoise" not in text and "EstimatorConfig" not in text and "\n" not in text
+    # the service reads the same file's mission keys the same way (and never the truth's)
+    if key in TRUTH_KEYS:
+        load_mission(path)
+    else:
+        with pytest.raises(ConfigError, match=f"scenario file .*: {key} must be"):
+            load_mission(path)
     # the edges the range allows load
     for edge in [v for v, ok in ((lo, lo_ok), (hi, hi_ok)) if ok and math.isfinite(v)]:
         path.write_text(f"{key} = {edge!r}\n{extra}")
