@@ -22,11 +22,11 @@ TRUTH_KEYS = ("source", "start", "start_heading_deg", "steps", "vehicles")
 
 
 #: every numeric scenario key with its range, in the unit the file uses: (low, low allowed,
-#: high, high allowed, unit). A relative step error of 1 or more could stop or reverse a
+#: high, high allowed, unit). A relative step error above 1 could reverse a
 #: step; bounds and headings past a full turn say nothing more.
 NUMERIC_KEYS: dict[str, tuple[float, bool, float, bool, str]] = {
     "step": (0.0, False, math.inf, False, "m"),
-    "step_rel_bound": (0.0, True, 1.0, False, ""),
+    "step_rel_bound": (0.0, True, 1.0, True, ""),
     "heading_bound_deg": (0.0, True, 180.0, True, "deg"),
     "bearing_bound_deg": (0.0, False, 180.0, True, "deg"),
     "bearing_dof": (2.0, False, math.inf, False, ""),

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from robustloc.errors import ConfigError
 from robustloc.sim.compare import ESTIMATORS, CompareResult, compare
-from robustloc.sim.report import AWARE_FAMILIES, REFERENCE
+from robustloc.sim.report import ALPHA, AWARE_FAMILIES, REFERENCE, too_few_runs
 from robustloc.sim.scenarios import Scenario, load_scenario
 from robustloc.sim.strategies import family, parse_strategies
 
@@ -121,10 +121,12 @@ def _cell(summary: dict, name: str) -> dict:
     return cell
 
 
-def grid_claims(table: dict, baseline: str) -> dict:
+def grid_claims(table: dict, baseline: str | None, runs: int | None = None) -> dict:
     """Per scenario, the best uncertainty-aware rule (fewest divergent runs, then the smallest
     ratio), whether it is significantly worse than the baseline, and whether it is >= 30 %
-    better wherever the oracle is (upper end of the ratio CI at or below 0.70)."""
+    better wherever the oracle is (upper end of the ratio CI at or below 0.70). ``why`` (None
+    when testable): why ``runs`` runs cannot make any of these verdicts significant
+    (:func:`robustloc.sim.report.too_few_runs`, Holm over the strategies paired)."""
     out = {}
     for scn, cells in table.items():
         aware = {s: c for s, c in cells.items() if family(s) in AWARE_FAMILIES and c["ratio"] is not None}
@@ -135,8 +137,10 @@ def grid_claims(table: dict, baseline: str) -> dict:
         oracles = [s for s, c in cells.items() if family(s) == "oracle" and c["ratio"] is not None]
         # the oracle of the rules' own horizon when it ran, else the first one
         oracle = cells[min(oracles, key=lambda s: s != "oracle-d")] if oracles else None
+        paired = sum(1 for c in cells.values() if c["ratio"] is not None)
         entry = {"best": best, "ratio": b["ratio"], "ratio_ci": b["ratio_ci"], "verdict": b["verdict"],
-                 "not_worse": b["verdict"] != "higher"}
+                 "not_worse": b["verdict"] != "higher",
+                 "why": None if runs is None else too_few_runs(runs, paired, ALPHA)}
         if oracle is not None:
             oracle_30 = oracle["ratio_ci"][1] is not None and oracle["ratio_ci"][1] <= 0.70
             best_30 = b["ratio_ci"][1] is not None and b["ratio_ci"][1] <= 0.70 and b["verdict"] == "lower"
@@ -180,10 +184,13 @@ def grid_markdown(result: dict, command: str) -> str:
         for scn, c in result["claims"].items():
             text = (f"- {scn}: best {c['best']}, ratio {_f(c['ratio'])} [{_f(c['ratio_ci'][0])}, "
                     f"{_f(c['ratio_ci'][1])}] ({c['verdict']}); never significantly worse than {baseline}: "
-                    f"**{'holds' if c['not_worse'] else 'does not hold'}**")
+                    + (f"**not testable** ({c['why']})" if c.get("why") else
+                       f"**{'holds' if c['not_worse'] else 'does not hold'}**"))
             if "oracle_ratio" in c:
                 text += f"; {c['oracle']} ratio {_f(c['oracle_ratio'])}"
-                if c["best_30_where_oracle_30"] is None:
+                if c.get("why"):
+                    text += ", the ≥ 30 % claim not testable either"
+                elif c["best_30_where_oracle_30"] is None:
                     text += " (the oracle is not shown ≥ 30 % better here: its ratio CI reaches above 0.70)"
                 else:
                     text += (f", the oracle is ≥ 30 % better and the best rule is too: "
@@ -210,7 +217,7 @@ def compare_grid(path: str | Path, *, out: str | Path = "out/grid", jobs: int = 
     result = {"strategies": list(grid.strategies), "baseline": grid.baseline, "runs": grid.runs, "seed": grid.seed,
               "estimator": grid.estimator, "guard": grid.guard,
               "steps": {r.summary["scenario"]: r.summary["steps"] for r in results},
-              "table": table, "claims": grid_claims(table, grid.baseline)}
+              "table": table, "claims": grid_claims(table, grid.baseline, grid.runs)}
     (out / "grid.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     (out / "grid.md").write_text(grid_markdown(result, cmd), encoding="utf-8")
     if figures:

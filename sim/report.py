@@ -248,7 +248,7 @@ SPIRAL_BELOW = 0.8
 #: the shortest path, x the initial range, on which the shape claims can be judged: a robot that
 #: starts tangent to the circle (as every rule's first heading, perpendicular to the first
 #: bearing) and never turns leaves the circle band only after sqrt(1.2^2 - 1) = 0.66 x the
-#: initial range; a circle has then turned 38 deg, and a spiral at 18 deg or more off the
+#: initial range; a circle has then turned 38 deg, and a spiral about 18 deg or more off the
 #: tangent (range falling by sin of that angle per metre) has reached 0.8 x
 MIN_SHAPE_PATH = math.sqrt(CIRCLE_BAND[1] ** 2 - 1.0)
 
@@ -257,7 +257,7 @@ def _runs(n: int) -> str:
     return f"{n} run" + ("" if n == 1 else "s")
 
 
-def _too_few_runs(runs: int, comparisons: int, alpha: float) -> str | None:
+def too_few_runs(runs: int, comparisons: int, alpha: float) -> str | None:
     """Why a verdict over ``comparisons`` Holm-adjusted signed-rank tests cannot be significant
     with ``runs`` pairs (None when it can)."""
     need = min_runs_for_significance(alpha, comparisons)
@@ -273,7 +273,7 @@ def _shape_untestable(summary: dict) -> str | None:
     """Why the circle / spiral claims cannot be judged on this run (None when they can): fewer
     runs than a test at ALPHA needs (the sign test of "every run on one side" is 2^(1-n)), or a
     path shorter than MIN_SHAPE_PATH x the initial range."""
-    why = _too_few_runs(summary["runs"], 1, summary["alpha"])
+    why = too_few_runs(summary["runs"], 1, summary["alpha"])
     if why is not None:
         return why
     length = summary["path_length"] / summary["initial_range"]
@@ -345,7 +345,7 @@ def claims(summary: dict) -> dict:
             out[key] = numbers | {"holds": ok, "testable": True,
                                   "result": _result(ok, lo is not None and lo / initial >= SPIRAL_BELOW)}
     error_why = (f"{REFERENCE} was not among the strategies" if REFERENCE not in per else
-                 _too_few_runs(summary["runs"], reference_comparisons(summary), summary["alpha"]))
+                 too_few_runs(summary["runs"], reference_comparisons(summary), summary["alpha"]))
     for name in ERROR_CLAIM_RULES:
         key = f"{name.replace('-', '_')}_beats_identification_d"
         p = _versus_reference(summary, name)
@@ -418,7 +418,7 @@ def _fleet_text(vehicles: int) -> str:
 def _no_verdict_possible(runs: int, comparisons: int, alpha: float) -> list[str]:
     """summary.md's warning (lines) that no paired verdict can be significant with ``runs``
     runs and Holm over ``comparisons`` strategies; [] when one can."""
-    why = _too_few_runs(runs, comparisons, alpha)
+    why = too_few_runs(runs, comparisons, alpha)
     return [] if why is None else [f"**No verdict below can be significant**: {why}.", ""]
 
 
@@ -568,7 +568,7 @@ def oracle_markdown(summary: dict) -> list[str]:
 
 def _oracle_section(name: str, o: dict, last: str, horizon: str, runs: int, alpha: float) -> list[str]:
     beaten = [s for s, b in o["info_bound"].items() if b[last]["verdict"] == "lower"]
-    why = _too_few_runs(runs, len(o["info_bound"]), alpha)
+    why = too_few_runs(runs, len(o["info_bound"]), alpha)
     lines = ["", f"## Gap to the oracle ({name})", "",
              (f"{name} knows the true source and plans, {horizon}, the known-position "
               "Fisher information at the truth (D-optimality: it maximises det J, J = Σ g gᵀ/σ_m² over the true "

@@ -27,9 +27,9 @@ TOML keys (all optional, defaults = paper-2016)::
     ]
 
 The numeric keys' ranges are ``robustloc.scenario_files.NUMERIC_KEYS`` (step > 0 m,
-step_rel_bound in [0, 1), heading_bound_deg in [0, 180], bearing_bound_deg in (0, 180], bearing_dof > 2, outlier_rate
-in [0, 1), model_sigma >= 0 m, start_heading_deg in [-360, 360]); a value outside is a
-ConfigError naming the key and the unit written.
+step_rel_bound in [0, 1], heading_bound_deg in [0, 180], bearing_bound_deg in (0, 180],
+bearing_dof > 2, outlier_rate in [0, 1), model_sigma >= 0 m, start_heading_deg in
+[-360, 360]); a value outside is a ConfigError naming the key and the unit written.
 
 Vehicle 1 starts at ``start`` / ``start_heading_deg``; each entry of ``vehicles`` adds the
 next vehicle (2, 3, ...) with its own start (m, finite, off the source) and heading, so a

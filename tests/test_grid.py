@@ -47,6 +47,9 @@ def test_tiny_grid_writes_one_table_and_one_figure(tmp_path):
         assert cells["posterior-d"]["divergent_runs"] == summary["strategies"]["posterior-d"]["divergent_runs"]
     md = (tmp_path / "out" / "grid.md").read_text()
     assert "| student-t |" in md and "| scenario | identification-d | posterior-d |" in md
+    # 3 runs cannot show a rule significantly worse: the per-scenario claim says so, with the reason
+    assert "never significantly worse than identification-d: **not testable** (3 runs, fewer than 6" in md
+    assert "**holds**" not in md
     png = (tmp_path / "out" / "grid.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
