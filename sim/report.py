@@ -595,14 +595,15 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
     first = summaries[0]
     last = first["checkpoints"][-1]
     seeds = [s["seed"] for s in summaries]
-    baseline = first.get("baseline") or "no baseline (none run)"
+    baseline = first.get("baseline")
     lines = [f"# Criterion comparison on {len(seeds)} seeds — {first['scenario']}, {first['estimator']} estimator", "",
              f"Command: `{command}`", "",
              (f"{_runs(first['runs'])} x {first['steps']} steps per strategy and seed; seeds {', '.join(map(str, seeds))} "
               f"(one directory each, with its own summary.md). Step {last}. Brackets: the within-seed bootstrap "
-              f"95 % CI; 'spread' = the largest over the smallest median across seeds. Ratio: the paired median "
-              f"per-run error ratio to {baseline}; verdicts as in each summary.md (CI excludes 1 and "
-              f"Holm-adjusted Wilcoxon p < {first['alpha']})."), "",
+              f"95 % CI; 'spread' = the largest over the smallest median across seeds. "
+              + (f"Ratio: the paired median per-run error ratio to {baseline}; verdicts as in each summary.md (CI "
+                 f"excludes 1 and Holm-adjusted Wilcoxon p < {first['alpha']})." if baseline else
+                 "No ratio: no baseline was among the strategies.")), "",
              "| strategy | " + " | ".join(f"median err, seed {s}" for s in seeds) + " | spread | "
              + " | ".join(f"ratio, seed {s}" for s in seeds) + " |",
              "|---|" + "---|" * (2 * len(seeds) + 1)]
@@ -613,7 +614,8 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
         cells.append(_f(max(ok) / min(ok), 2) if len(ok) == len(med) else "–")
         for x in summaries:
             p = x["strategies"][name].get("paired", {}).get(last)
-            cells.append("baseline" if p is None else f"{_ci(p['median_ratio'], p['median_ratio_ci'], 3)} {p['verdict']}")
+            cells.append(("baseline" if baseline else "–") if p is None else
+                         f"{_ci(p['median_ratio'], p['median_ratio_ci'], 3)} {p['verdict']}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines.append("")
     return "\n".join(lines)
