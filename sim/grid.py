@@ -30,7 +30,7 @@ from pathlib import Path
 
 from robustloc.errors import ConfigError
 from robustloc.sim.compare import ESTIMATORS, CompareResult, compare
-from robustloc.sim.report import ALPHA, AWARE_FAMILIES, REFERENCE, too_few_runs
+from robustloc.sim.report import ALPHA, AWARE_FAMILIES, REFERENCE, runs_text, too_few_runs
 from robustloc.sim.scenarios import Scenario, load_scenario
 from robustloc.sim.strategies import family, parse_strategies
 
@@ -160,7 +160,7 @@ def grid_markdown(result: dict, command: str) -> str:
     strategies, baseline = result["strategies"], result["baseline"]
     lines = [f"# Criterion comparison grid — {len(result['table'])} scenarios x {len(strategies)} strategies", "",
              f"Command: `{command}`", "",
-             (f"{result['runs']} runs per strategy and scenario, seed {result['seed']}, {result['estimator']} "
+             (f"{runs_text(result['runs'])} per strategy and scenario, seed {result['seed']}, {result['estimator']} "
               f"estimator, trap guard {'on' if result['guard'] else 'off'}; each scenario's full summary in its "
               f"folder. Cell: the paired median per-run error ratio to {baseline} at the last step [bootstrap "
               "95 % CI], **bold** when the verdict is significant (CI excludes 1 and Holm-adjusted Wilcoxon "

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robustloc.sim.report import runs_text
 from robustloc.sim.stats import worst_case_percentile
 from robustloc.sim.strategies import family
 
@@ -113,7 +114,8 @@ def colours(strategies) -> dict[str, tuple]:
 
 def _title(config) -> str:
     fleet = f"{config.scenario.n_vehicles} vehicles, " if config.scenario.n_vehicles > 1 else ""
-    return (f"{config.scenario.name}, {fleet}{config.estimator} estimator, {config.runs} runs x {config.steps} steps, "
+    return (f"{config.scenario.name}, {fleet}{config.estimator} estimator, {runs_text(config.runs)} x "
+            f"{config.steps} steps, "
             f"seed {config.seed}{'' if config.guard else ', trap guard off'}")
 
 
@@ -398,7 +400,8 @@ def grid_figure(result: dict, command: str | None = None):
     ax.set_xlabel("strategy")
     ax.set_ylabel("scenario")
     fig.suptitle(f"Paired median error ratio to {result['baseline']} at the last step\n* significant (CI excludes 1, "
-                 f"Holm p < 0.05); {result['runs']} runs, seed {result['seed']}, {result['estimator']} estimator, "
+                 f"Holm p < 0.05); {runs_text(result['runs'])}, seed {result['seed']}, {result['estimator']} "
+                 "estimator, "
                  f"trap guard {'on' if result['guard'] else 'off'}", fontsize=9)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     stamp(fig, command)

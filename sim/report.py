@@ -253,7 +253,8 @@ SPIRAL_BELOW = 0.8
 MIN_SHAPE_PATH = math.sqrt(CIRCLE_BAND[1] ** 2 - 1.0)
 
 
-def _runs(n: int) -> str:
+def runs_text(n: int) -> str:
+    """A count of runs in prose: "1 run", "2 runs"."""
     return f"{n} run" + ("" if n == 1 else "s")
 
 
@@ -265,7 +266,7 @@ def too_few_runs(runs: int, comparisons: int, alpha: float) -> str | None:
         return None
     holm_text = f", Holm-adjusted over {comparisons} strategies" if comparisons > 1 else ""
     smallest = "2^(1-n)" if comparisons == 1 else f"{comparisons} x 2^(1-n)"
-    return (f"{_runs(runs)}, fewer than {need}: the fewest at which the exact two-sided signed-rank test"
+    return (f"{runs_text(runs)}, fewer than {need}: the fewest at which the exact two-sided signed-rank test"
             f"{holm_text} can reach p < {alpha:g}, its smallest p being {smallest}")
 
 
@@ -431,7 +432,7 @@ def markdown(summary: dict, command: str) -> str:
     baseline = summary.get("baseline")
     lines = [f"# Criterion comparison — {summary['scenario']}, {summary['estimator']} estimator", "",
              f"Command: `{command}`", "",
-             (f"{_fleet_text(summary.get('vehicles', 1))}{_runs(summary['runs'])} x {summary['steps']} steps per "
+             (f"{_fleet_text(summary.get('vehicles', 1))}{runs_text(summary['runs'])} x {summary['steps']} steps per "
               f"strategy, seed {summary['seed']}, "
               f"trap guard {'on' if summary['guard'] else 'off'} for the uncertainty/posterior/lookahead families "
               f"(identification-* and paper-uncertainty-d are never guarded), "
@@ -598,7 +599,8 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
     baseline = first.get("baseline")
     lines = [f"# Criterion comparison on {len(seeds)} seeds — {first['scenario']}, {first['estimator']} estimator", "",
              f"Command: `{command}`", "",
-             (f"{_runs(first['runs'])} x {first['steps']} steps per strategy and seed; seeds {', '.join(map(str, seeds))} "
+             (f"{runs_text(first['runs'])} x {first['steps']} steps per strategy and seed; seeds "
+              f"{', '.join(map(str, seeds))} "
               f"(one directory each, with its own summary.md). Step {last}. Brackets: the within-seed bootstrap "
               f"95 % CI; 'spread' = the largest over the smallest median across seeds. "
               + (f"Ratio: the paired median per-run error ratio to {baseline}; verdicts as in each summary.md (CI "

@@ -30,8 +30,8 @@ def _summary(runs=60, path_length=1.2, circle_ratio=0.95, spiral_ci=(0.4, 0.6), 
     for i in range(strategies - 2):
         data[f"straight-{i}"] = {"error": base * rng.lognormal(0.0, 0.3, (runs, 3))}
     block = paired_block(data, tuple(data), "identification-d", (1, 2, 3), np.random.default_rng(1))
-    per = {s: {"family": s.partition("-")[0], "final_distance_ratio": circle_ratio, "final_distance_ci": list(spiral_ci),
-               "divergent_runs": 0} for s in data}
+    per = {s: {"family": s.partition("-")[0], "final_distance_ratio": circle_ratio,
+               "final_distance_ci": list(spiral_ci), "divergent_runs": 0} for s in data}
     for s, b in block.items():
         per[s]["paired"] = b
     return {"checkpoints": ["1", "2", "3"], "initial_range": 1.0, "baseline": "identification-d", "strategies": per,

@@ -152,7 +152,8 @@ def test_fewest_runs_for_a_significant_signed_rank_test():
     assert wilcoxon_signed_rank(-np.arange(1.0, 7.0))["p"] < 0.05 < wilcoxon_signed_rank(-np.arange(1.0, 6.0))["p"]
     # Holm over m comparisons multiplies the smallest p by m: 18 strategies need 10 runs
     assert min_runs_for_significance(0.05, 18) == 10
-    assert holm([smallest_signed_rank_p(10)] + [1.0] * 17)[0] < 0.05 <= holm([smallest_signed_rank_p(9)] + [1.0] * 17)[0]
+    rest = [1.0] * 17
+    assert holm([smallest_signed_rank_p(10)] + rest)[0] < 0.05 <= holm([smallest_signed_rank_p(9)] + rest)[0]
     with pytest.raises(ValueError):
         min_runs_for_significance(0.0)
 
