@@ -14,7 +14,9 @@ headings in rad):
   baseline's in the same run (:func:`robustloc.sim.stats.paired_comparison`: median ratio,
   median difference, win rate with paired bootstrap CIs, Wilcoxon signed-rank p, its Holm
   adjustment over the strategies, and the verdict); and the paper's qualitative claims
-  checked on those numbers (:func:`claims`);
+  checked on those numbers (:func:`claims`), each only where the run can refute it (enough
+  runs for a test at 5 % after Holm's adjustment, a path long enough to tell a circle from a
+  straight line), else "not testable" with the reason;
 - :func:`markdown` -> ``summary.md``.
 
 Figures: :mod:`robustloc.sim.plots`. Bootstrap draws come from a generator seeded by the
@@ -258,15 +260,16 @@ def runs_text(n: int) -> str:
     return f"{n} run" + ("" if n == 1 else "s")
 
 
-def too_few_runs(runs: int, comparisons: int, alpha: float) -> str | None:
-    """Why a verdict over ``comparisons`` Holm-adjusted signed-rank tests cannot be significant
-    with ``runs`` pairs (None when it can)."""
+def too_few_runs(runs: int, comparisons: int, alpha: float, test: str = "signed-rank test") -> str | None:
+    """Why a verdict over ``comparisons`` Holm-adjusted signed-rank tests (or another test whose
+    smallest two-sided p on n runs is also 2^(1-n), named ``test``) cannot be significant with
+    ``runs`` runs (None when it can)."""
     need = min_runs_for_significance(alpha, comparisons)
     if runs >= need:
         return None
     holm_text = f", Holm-adjusted over {comparisons} strategies" if comparisons > 1 else ""
     smallest = "2^(1-n)" if comparisons == 1 else f"{comparisons} x 2^(1-n)"
-    return (f"{runs_text(runs)}, fewer than {need}: the fewest at which the exact two-sided signed-rank test"
+    return (f"{runs_text(runs)}, fewer than {need}: the fewest at which the exact two-sided {test}"
             f"{holm_text} can reach p < {alpha:g}, its smallest p being {smallest}")
 
 
@@ -274,7 +277,7 @@ def _shape_untestable(summary: dict) -> str | None:
     """Why the circle / spiral claims cannot be judged on this run (None when they can): fewer
     runs than a test at ALPHA needs (the sign test of "every run on one side" is 2^(1-n)), or a
     path shorter than MIN_SHAPE_PATH x the initial range."""
-    why = too_few_runs(summary["runs"], 1, summary["alpha"])
+    why = too_few_runs(summary["runs"], 1, summary["alpha"], "sign test (every run on one side)")
     if why is not None:
         return why
     length = summary["path_length"] / summary["initial_range"]
