@@ -244,7 +244,8 @@ def _paired_axes(config, summary):
     cps = summary["checkpoints"]
     fig, ax = plt.subplots(figsize=(8.0, 0.42 * max(len(names), 1) + 1.9))
     if not names:
-        ax.text(0.5, 0.5, f"no paired comparison (baseline {baseline} not run)", ha="center", transform=ax.transAxes)
+        why = "no baseline among the strategies" if baseline is None else f"no strategy besides {baseline}"
+        ax.text(0.5, 0.5, f"no paired comparison ({why})", ha="center", transform=ax.transAxes)
     return plt, baseline, per, names, cps, fig, ax
 
 
@@ -289,7 +290,8 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
     ax.invert_yaxis()
     ax.set_xlabel(f"median over runs of the error ratio  e(strategy) / e({baseline})  (1 = same error)")
     ax.grid(axis="x", which="both", alpha=0.3)
-    ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
+    if names:                   # no paired strategy: no legend (the axes say why)
+        ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
     ax.set_title(f"Per-run error ratio to {baseline}: median and 95 % paired bootstrap CI\nfilled = significant "
                  f"(CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)
@@ -323,7 +325,8 @@ def _difference_figure(config, summary, command=None):
     ax.set_xlabel(f"median of the per-run difference e(strategy) − e({baseline}), m  (< 0: smaller error; "
                   f"linear within ±{lin:.2g} m)", fontsize=8.5)
     ax.grid(axis="x", which="both", alpha=0.3)
-    ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
+    if names:                   # no paired strategy: no legend (the axes say why)
+        ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
     ax.set_title(f"Per-run error difference to {baseline}, m: median and 95 % paired bootstrap CI\nfilled = significant "
                  f"(ratio CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)

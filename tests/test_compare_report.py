@@ -166,6 +166,14 @@ def test_error_figure_over_missing_estimates_warns_nothing_and_draws_gaps():
         plt.close(fig)
 
 
+@pytest.mark.parametrize("strategies", ["posterior-d", "identification-d"])
+def test_figures_of_a_comparison_with_nothing_paired_warn_nothing(tmp_path, strategies):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = compare("paper-2016", runs=1, steps=3, strategies=strategies, out=tmp_path)
+    assert len(res.figures) == 5 and all(p.stat().st_size > 10_000 for p in res.figures)
+
+
 BAD_VALUES = {"step": 0, "step_rel_bound": 1.5, "heading_bound_deg": 400, "bearing_bound_deg": 400,
               "bearing_dof": 2, "outlier_rate": 1, "model_sigma": -1, "start_heading_deg": 1e308}
 
