@@ -10,7 +10,7 @@ The grid file (TOML) names the scenarios and the strategies and the comparison's
     guard = false             # the trap guard of the uncertainty/posterior/lookahead families
     estimator = "graph"       # or "implicit"
     candidates = 360
-    baseline = "identification-d"
+    baseline = "identification-d"   # optional, one of the strategies; default identification-d if listed
 
 A scenario is a preset (``sim.scenarios.PRESETS``), a case of the estimator grid
 (``sim.scenarios.CASES``: the noise kinds and geometries that ``benchmarks/estimator_grid.py``
@@ -30,7 +30,7 @@ from pathlib import Path
 
 from robustloc.errors import ConfigError
 from robustloc.sim.compare import ESTIMATORS, CompareResult, compare
-from robustloc.sim.report import AWARE_FAMILIES, REFERENCE
+from robustloc.sim.report import ALPHA, AWARE_FAMILIES, REFERENCE, runs_text, too_few_runs
 from robustloc.sim.scenarios import Scenario, load_scenario
 from robustloc.sim.strategies import family, parse_strategies
 
@@ -50,7 +50,7 @@ class Grid:
     guard: bool = True
     estimator: str = "graph"
     candidates: int = 360
-    baseline: str = REFERENCE
+    baseline: str | None = None     # None: identification-d when listed, else no pairing
 
 
 def load_grid(path: str | Path) -> Grid:
@@ -93,9 +93,12 @@ def load_grid(path: str | Path) -> Grid:
             raise ConfigError(f"grid file {path}: {key} must be an integer, got {v!r}")
     try:
         strategies = parse_strategies(",".join(strategies))
-        baseline = parse_strategies(data.get("baseline", REFERENCE))[0]
+        baseline = parse_strategies(data["baseline"])[0] if "baseline" in data else None
     except ConfigError as exc:
         raise ConfigError(f"grid file {path}: {exc}") from None
+    if baseline is not None and baseline not in strategies:
+        raise ConfigError(f"grid file {path}: baseline {baseline} is not among the strategies")
+    baseline = baseline or (REFERENCE if REFERENCE in strategies else None)
     return Grid(tuple(scenarios), strategies, runs=data.get("runs", 40), steps=data.get("steps"),
                 seed=data.get("seed", 0), guard=guard, estimator=estimator, candidates=data.get("candidates", 360),
                 baseline=baseline)
@@ -118,10 +121,12 @@ def _cell(summary: dict, name: str) -> dict:
     return cell
 
 
-def grid_claims(table: dict, baseline: str) -> dict:
+def grid_claims(table: dict, baseline: str | None, runs: int | None = None) -> dict:
     """Per scenario, the best uncertainty-aware rule (fewest divergent runs, then the smallest
     ratio), whether it is significantly worse than the baseline, and whether it is >= 30 %
-    better wherever the oracle is (upper end of the ratio CI at or below 0.70)."""
+    better wherever the oracle is (upper end of the ratio CI at or below 0.70). ``why`` (None
+    when testable): why ``runs`` runs cannot make any of these verdicts significant
+    (:func:`robustloc.sim.report.too_few_runs`, Holm over the strategies paired)."""
     out = {}
     for scn, cells in table.items():
         aware = {s: c for s, c in cells.items() if family(s) in AWARE_FAMILIES and c["ratio"] is not None}
@@ -132,8 +137,10 @@ def grid_claims(table: dict, baseline: str) -> dict:
         oracles = [s for s, c in cells.items() if family(s) == "oracle" and c["ratio"] is not None]
         # the oracle of the rules' own horizon when it ran, else the first one
         oracle = cells[min(oracles, key=lambda s: s != "oracle-d")] if oracles else None
+        paired = sum(1 for c in cells.values() if c["ratio"] is not None)
         entry = {"best": best, "ratio": b["ratio"], "ratio_ci": b["ratio_ci"], "verdict": b["verdict"],
-                 "not_worse": b["verdict"] != "higher"}
+                 "not_worse": b["verdict"] != "higher",
+                 "why": None if runs is None else too_few_runs(runs, paired, ALPHA)}
         if oracle is not None:
             oracle_30 = oracle["ratio_ci"][1] is not None and oracle["ratio_ci"][1] <= 0.70
             best_30 = b["ratio_ci"][1] is not None and b["ratio_ci"][1] <= 0.70 and b["verdict"] == "lower"
@@ -153,7 +160,7 @@ def grid_markdown(result: dict, command: str) -> str:
     strategies, baseline = result["strategies"], result["baseline"]
     lines = [f"# Criterion comparison grid — {len(result['table'])} scenarios x {len(strategies)} strategies", "",
              f"Command: `{command}`", "",
-             (f"{result['runs']} runs per strategy and scenario, seed {result['seed']}, {result['estimator']} "
+             (f"{runs_text(result['runs'])} per strategy and scenario, seed {result['seed']}, {result['estimator']} "
               f"estimator, trap guard {'on' if result['guard'] else 'off'}; each scenario's full summary in its "
               f"folder. Cell: the paired median per-run error ratio to {baseline} at the last step [bootstrap "
               "95 % CI], **bold** when the verdict is significant (CI excludes 1 and Holm-adjusted Wilcoxon "
@@ -177,10 +184,13 @@ def grid_markdown(result: dict, command: str) -> str:
         for scn, c in result["claims"].items():
             text = (f"- {scn}: best {c['best']}, ratio {_f(c['ratio'])} [{_f(c['ratio_ci'][0])}, "
                     f"{_f(c['ratio_ci'][1])}] ({c['verdict']}); never significantly worse than {baseline}: "
-                    f"**{'holds' if c['not_worse'] else 'does not hold'}**")
+                    + (f"**not testable** ({c['why']})" if c.get("why") else
+                       f"**{'holds' if c['not_worse'] else 'does not hold'}**"))
             if "oracle_ratio" in c:
                 text += f"; {c['oracle']} ratio {_f(c['oracle_ratio'])}"
-                if c["best_30_where_oracle_30"] is None:
+                if c.get("why"):
+                    text += ", the ≥ 30 % claim not testable either"
+                elif c["best_30_where_oracle_30"] is None:
                     text += " (the oracle is not shown ≥ 30 % better here: its ratio CI reaches above 0.70)"
                 else:
                     text += (f", the oracle is ≥ 30 % better and the best rule is too: "
@@ -207,7 +217,7 @@ def compare_grid(path: str | Path, *, out: str | Path = "out/grid", jobs: int = 
     result = {"strategies": list(grid.strategies), "baseline": grid.baseline, "runs": grid.runs, "seed": grid.seed,
               "estimator": grid.estimator, "guard": grid.guard,
               "steps": {r.summary["scenario"]: r.summary["steps"] for r in results},
-              "table": table, "claims": grid_claims(table, grid.baseline)}
+              "table": table, "claims": grid_claims(table, grid.baseline, grid.runs)}
     (out / "grid.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     (out / "grid.md").write_text(grid_markdown(result, cmd), encoding="utf-8")
     if figures:

@@ -7,7 +7,9 @@ One map convention for every plan view, as a map: east (world y) to the right, n
   vehicle's, for a fleet), the median-error run in black; every panel shows the source and
   the start(s);
 - ``error.png`` (paper Fig. 1b): source error against step, small multiples by family,
-  each panel with the baseline's median and inter-quartile band and the oracle's median;
+  each panel with the baseline's median and inter-quartile band and the oracle's median
+  (a run without an estimate ranks as the worst error; where a quantile falls on such
+  runs it is unobservable and the line has a gap);
 - ``paired.png``: the per-run error ratio to the baseline at each checkpoint (median with
   its paired bootstrap 95 % CI), filled where the difference is significant;
 - ``difference.png``: the same for the per-run error difference, m;
@@ -25,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from robustloc.sim.report import runs_text
+from robustloc.sim.stats import worst_case_percentile
 from robustloc.sim.strategies import family
 
 _FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens",
@@ -110,7 +114,8 @@ def colours(strategies) -> dict[str, tuple]:
 
 def _title(config) -> str:
     fleet = f"{config.scenario.n_vehicles} vehicles, " if config.scenario.n_vehicles > 1 else ""
-    return (f"{config.scenario.name}, {fleet}{config.estimator} estimator, {config.runs} runs x {config.steps} steps, "
+    return (f"{config.scenario.name}, {fleet}{config.estimator} estimator, {runs_text(config.runs)} x "
+            f"{config.steps} steps, "
             f"seed {config.seed}{'' if config.guard else ', trap guard off'}")
 
 
@@ -189,9 +194,9 @@ def error_figure(config, data, summary, command=None):
     col = colours(config.strategies)
 
     def band(err):
-        e = np.where(np.isfinite(err), err, np.inf)
-        med = np.median(e, axis=0)
-        q1, q3 = np.percentile(e, [25, 75], axis=0)
+        # a run without an estimate ranks as the worst; a quartile that falls on such runs is
+        # unobservable at that step and drawn as a gap
+        med, q1, q3 = worst_case_percentile(err, [50, 25, 75], axis=0)
         return _finite_or_nan(med), _finite_or_nan(q1), _finite_or_nan(q3)
 
     base = band(data[baseline]["error"]) if baseline in data else None
@@ -239,7 +244,8 @@ def _paired_axes(config, summary):
     cps = summary["checkpoints"]
     fig, ax = plt.subplots(figsize=(8.0, 0.42 * max(len(names), 1) + 1.9))
     if not names:
-        ax.text(0.5, 0.5, f"no paired comparison (baseline {baseline} not run)", ha="center", transform=ax.transAxes)
+        why = "no baseline among the strategies" if baseline is None else f"no strategy besides {baseline}"
+        ax.text(0.5, 0.5, f"no paired comparison ({why})", ha="center", transform=ax.transAxes)
     return plt, baseline, per, names, cps, fig, ax
 
 
@@ -284,7 +290,8 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
     ax.invert_yaxis()
     ax.set_xlabel(f"median over runs of the error ratio  e(strategy) / e({baseline})  (1 = same error)")
     ax.grid(axis="x", which="both", alpha=0.3)
-    ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
+    if names:                   # no paired strategy: no legend (the axes say why)
+        ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
     ax.set_title(f"Per-run error ratio to {baseline}: median and 95 % paired bootstrap CI\nfilled = significant "
                  f"(CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)
@@ -318,7 +325,8 @@ def _difference_figure(config, summary, command=None):
     ax.set_xlabel(f"median of the per-run difference e(strategy) − e({baseline}), m  (< 0: smaller error; "
                   f"linear within ±{lin:.2g} m)", fontsize=8.5)
     ax.grid(axis="x", which="both", alpha=0.3)
-    ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
+    if names:                   # no paired strategy: no legend (the axes say why)
+        ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
     ax.set_title(f"Per-run error difference to {baseline}, m: median and 95 % paired bootstrap CI\nfilled = significant "
                  f"(ratio CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)
@@ -337,7 +345,7 @@ def crlb_figure(config, data, summary, command=None):
         crlb = data[s]["crlb"]
         err = data[s]["error"]
         c, ls = col[s]
-        med = np.median(np.where(np.isfinite(crlb), crlb, np.inf), axis=0)
+        med = worst_case_percentile(crlb, 50, axis=0)
         a1.plot(steps, _finite_or_nan(med), color=c, ls=ls, lw=1.6, label=s)
         ok = np.isfinite(crlb) & np.isfinite(err)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -395,7 +403,8 @@ def grid_figure(result: dict, command: str | None = None):
     ax.set_xlabel("strategy")
     ax.set_ylabel("scenario")
     fig.suptitle(f"Paired median error ratio to {result['baseline']} at the last step\n* significant (CI excludes 1, "
-                 f"Holm p < 0.05); {result['runs']} runs, seed {result['seed']}, {result['estimator']} estimator, "
+                 f"Holm p < 0.05); {runs_text(result['runs'])}, seed {result['seed']}, {result['estimator']} "
+                 "estimator, "
                  f"trap guard {'on' if result['guard'] else 'off'}", fontsize=9)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     stamp(fig, command)

@@ -26,6 +26,11 @@ TOML keys (all optional, defaults = paper-2016)::
       {start = [1.0, 1.0], start_heading_deg = 180.0},   # start_heading_deg optional, 0
     ]
 
+The numeric keys' ranges are ``robustloc.scenario_files.NUMERIC_KEYS`` (step > 0 m,
+step_rel_bound in [0, 1], heading_bound_deg in [0, 180], bearing_bound_deg in (0, 180],
+bearing_dof > 2, outlier_rate in [0, 1), model_sigma >= 0 m, start_heading_deg in
+[-360, 360]); a value outside is a ConfigError naming the key and the unit written.
+
 Vehicle 1 starts at ``start`` / ``start_heading_deg``; each entry of ``vehicles`` adds the
 next vehicle (2, 3, ...) with its own start (m, finite, off the source) and heading, so a
 file without ``vehicles`` is a one-robot scenario. ``robustloc sim
@@ -49,7 +54,7 @@ import numpy as np
 
 from robustloc.errors import ConfigError
 from robustloc.graphs.mission import MISSIONS, MissionModel
-from robustloc.scenario_files import TRUTH_KEYS, read_scenario_file, scenario_path
+from robustloc.scenario_files import NUMERIC_KEYS, TRUTH_KEYS, check_numeric_keys, read_scenario_file, scenario_path
 
 #: most vehicles a scenario may have (vehicle 1 and MAX_VEHICLES - 1 entries of ``vehicles``)
 MAX_VEHICLES = 16
@@ -85,6 +90,7 @@ class Scenario(MissionModel):
     vehicles: tuple[VehicleStart, ...] = ()
 
     def __post_init__(self) -> None:
+        check_numeric_keys({k: getattr(self, k) for k in NUMERIC_KEYS}, f"scenario {self.name!r}")
         super().__post_init__()
         for name in ("source", "start"):
             v = getattr(self, name)
@@ -120,9 +126,7 @@ class Scenario(MissionModel):
                                   f"got {v!r}")
             if not _finite_pair(v.start):
                 raise ConfigError(f"{where}: vehicle {n}: start must be two finite numbers, got {v.start!r}")
-            if not _finite_number(v.start_heading_deg):
-                raise ConfigError(f"{where}: vehicle {n}: start_heading_deg must be a finite number, "
-                                  f"got {v.start_heading_deg!r}")
+            check_numeric_keys({"start_heading_deg": v.start_heading_deg}, f"{where}: vehicle {n}")
             start = (float(v.start[0]), float(v.start[1]))
             if math.dist(self.source, start) == 0.0:
                 raise ConfigError(f"{where}: vehicle {n}: start must differ from source")
@@ -271,6 +275,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     if path is None:
         return PRESETS[str(name_or_path)]
     data = read_scenario_file(path)
+    check_numeric_keys(data, f"scenario file {path}")
     mission = MissionModel.from_mapping(data, path.stem, where=f"scenario file {path}", ignore=TRUTH_KEYS)
     truth = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items() if k in TRUTH_KEYS}
     try:
