@@ -125,8 +125,9 @@ class GraphEstimatorRecovery:
         spread then wide) but whose residual now exceeds ``outlier_gate`` times its
         predicted std at the current estimate (its sigma, the heading's for a body-frame
         one, and ``h P h^T`` with P the joint covariance of its vehicle's latest committed
-        pose and the source: the loosest of its vehicle's poses, so the test errs on
-        keeping) is an outlier after all: it joins ``_regated`` (kept out of the graph from
+        pose and the source, and ``g S g^T`` with S its own pose's dead-reckoning
+        covariance (a pose that left the window keeps the estimate it had then): the test
+        errs on keeping) is an outlier after all: it joins ``_regated`` (kept out of the graph from
         then on, across restarts; still in ``bearings``) and True is returned, for the
         caller to restart from the records without it. This is the batch reference's
         gate at its optimum, applied online once the estimate has converged."""
@@ -151,6 +152,13 @@ class GraphEstimatorRecovery:
             sel = vehicles == v
             p = got[1] if got is not None else np.pad(self._source_cov, ((2, 0), (2, 0)))
             var[sel] += np.einsum("ij,jk,ik->i", h[sel], p, h[sel])
+        # and the bearing's pose's own dead-reckoning covariance: a pose that left the window
+        # keeps the estimate it had then, which later bearings on the source do not move
+        pidx = rows[:, 1].astype(np.int64)
+        for v in np.unique(vehicles):
+            sel = vehicles == v
+            s_dr = self._walks[int(v)].cum.array[pidx[sel]].reshape(-1, 2, 2)
+            var[sel] += np.einsum("ki,kij,kj->k", g[sel], s_dr, g[sel])
         bad = np.abs(e) > c.outlier_gate * np.sqrt(var)
         new = [int(i) for i in np.flatnonzero(bad) if int(i) not in self._outlier_set and int(i) not in self._regated]
         if not new:
