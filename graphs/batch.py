@@ -181,9 +181,9 @@ def solve_source_gated(positions, azimuths, sigmas, loss: str = "none", k: float
     source re-solved on the rest (from that solution), until the set is stable or for
     GATE_ROUNDS rounds; ``keep`` (K,) bool is the final set, the solution's chi^2 and
     information are of the kept bearings, its ``z`` of all K at it. A robust loss bounds an
-    outlier's pull but does not remove it: with 30 % of the bearings wrong, the maximum
-    likelihood of all of them can sit where the kept ones' chi^2 is far from its minimum
-    (the entry test's range profile then "rose" by a negative amount). ``gate`` 0: no gate,
+    outlier's pull but does not remove it: with many bearings wrong, the maximum
+    likelihood of all of them can sit where the kept ones' chi^2 is far from its minimum,
+    so a test on the kept ones must start from their own optimum. ``gate`` 0: no gate,
     keep all. ``position_cov`` (K, 2, 2): the positions' own covariance (dead reckoning's),
     added to the gate's variance through the bearing's gradient (``sigma^2 + g S g^T``) and
     not to the fit's weights: with bearings far more precise than the positions they were

@@ -232,6 +232,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         #: indices, kept out of the graph across restarts; ``regates`` restarts it caused
         self._regated: set[int] = set()
         self.regates = 0
+        self._regate_mark = 0                     # in-graph bearings at entry or the last re-gate
         self._entry_try: tuple | None = None      # (bearings, estimate, cov, reason, bounded) of the last entry test
         self._entry_mark = 0                      # bearings at the last entry test
         self._range_floor: tuple | None = None    # the last entry test's range floor: its inputs, or (origin, rho_low)
@@ -425,12 +426,13 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
                 log.warning("the gate refused %d of the last %d bearings: restarting from the records",
                             sum(self._gate_recent), len(self._gate_recent))
                 self.restarts += 1
-                reason = self._restart()
-            if self._entered and self._regate():
-                self.regates += 1
+                self._regated = set()      # the estimate was wrong: its re-gate verdicts too
                 reason = self._restart()
             if self._entered:
                 self._check_stuck()
+            if self._entered and self._regate():
+                self.regates += 1
+                reason = self._restart()
         except EstimationError as exc:
             failure = str(exc)
             self.failures += 1
@@ -536,6 +538,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         if entering:
             self._entered = True
             self._pending_from = None
+            self._regate_mark = self.archived_bearings + self.window_bearings   # the first re-gate 10 % on
             for i in gated:
                 self._count_outlier(i)
         self._gate_covs = {}

@@ -21,7 +21,7 @@ from robustloc.graphs.archive import BearingArchive
 from robustloc.graphs.batch import range_profile, solve_source, solve_source_gated, source_chi2
 from robustloc.graphs.factors import odometry_factor
 from robustloc.graphs.keys import SOURCE_KEY, pose_key
-from robustloc.graphs.models import azimuth_gradient, wrap_angle
+from robustloc.graphs.models import azimuth, azimuth_gradient, wrap_angle
 from robustloc.graphs.records import BearingRecord
 
 log = logging.getLogger(__name__)
@@ -42,6 +42,10 @@ RANGE_FLOOR_DIRECTIONS = 61
 #: a chi^2 lower by ``resolve_chi2``): nearer, the incremental solution is not stuck, and
 #: the check's rows (poses fixed at their estimates) are cruder than the graph's
 RESOLVE_SIGMAS = 3.0
+
+#: a re-gate that would refuse more than this fraction of the graph's bearings refuses none:
+#: so many far off says the estimate is what is wrong (the lockout restart's case)
+REGATE_MAX_FRACTION = 0.1
 
 #: fewest bearings (after the gate) the source enters with: at least 3 degrees of freedom
 #: left in its fit, so one early bearing cannot place it alone
@@ -118,6 +122,22 @@ class GraphEstimatorRecovery:
             var += float(g @ self._source_cov @ g)
         return abs(e) > self.config.outlier_gate * math.sqrt(var)
 
+    def _bearing_variances(self, rows: np.ndarray) -> np.ndarray:
+        """Each bearing's variance in the world frame (K,): its sigma^2, plus for a body-frame
+        one the heading's (records.measured_heading's: the start prior's on pose 0)."""
+        c = self.config
+        heading_var = np.where(rows[:, 1] == 0, c.start_heading_std**2, c.odometry_heading_std**2)
+        return rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, heading_var, 0.0)
+
+    def _dead_reckoning_covs(self, rows: np.ndarray) -> np.ndarray:
+        """(K, 2, 2): each bearing's pose's dead-reckoning (random-walk) covariance."""
+        out = np.empty((len(rows), 2, 2))
+        vehicles = rows[:, 0].astype(np.int64)
+        for v in np.unique(vehicles):
+            sel = vehicles == v
+            out[sel] = self._walks[int(v)].cum.array[rows[sel, 1].astype(np.int64)].reshape(-1, 2, 2)
+        return out
+
     def _regate(self) -> bool:
         """Gate the graph's bearings again at the current estimate, at the cadence of the
         re-solve check (the bearings in the graph grown by ``resolve_growth``; amortised
@@ -135,33 +155,30 @@ class GraphEstimatorRecovery:
         if c.outlier_gate <= 0 or self._source is None:
             return False
         n = self.archived_bearings + self.window_bearings
-        if n - self._check_mark < max(1.0, c.resolve_growth * self._check_mark):
+        if not self._check_mark or n - self._regate_mark < max(1.0, c.resolve_growth * self._regate_mark):
             return False
+        self._regate_mark = n
         u, m = self.bearing_arrays()
         rows = self.bearings.array
-        d = self._source - u
-        rho2 = np.maximum(np.sum(d * d, axis=1), 1e-300)
-        e = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - m)
-        heading_var = np.where(rows[:, 1] == 0, c.start_heading_std**2, c.odometry_heading_std**2)
-        var = rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, heading_var, 0.0)
-        g = np.stack([-d[:, 1], d[:, 0]], axis=1) / rho2[:, None]
+        e = wrap_angle(azimuth(self._source, u) - m)
+        g = azimuth_gradient(self._source, u)
         h = np.concatenate([-g, g], axis=1)
+        # and the bearing's pose's own dead-reckoning covariance: a pose that left the window
+        # keeps the estimate it had then, which later bearings on the source do not move
+        var = self._bearing_variances(rows) + np.einsum("ki,kij,kj->k", g, self._dead_reckoning_covs(rows), g)
         vehicles = rows[:, 0].astype(np.int64)
         for v in np.unique(vehicles):
             got = self._committed_joint(int(v))
             sel = vehicles == v
             p = got[1] if got is not None else np.pad(self._source_cov, ((2, 0), (2, 0)))
             var[sel] += np.einsum("ij,jk,ik->i", h[sel], p, h[sel])
-        # and the bearing's pose's own dead-reckoning covariance: a pose that left the window
-        # keeps the estimate it had then, which later bearings on the source do not move
-        pidx = rows[:, 1].astype(np.int64)
-        for v in np.unique(vehicles):
-            sel = vehicles == v
-            s_dr = self._walks[int(v)].cum.array[pidx[sel]].reshape(-1, 2, 2)
-            var[sel] += np.einsum("ki,kij,kj->k", g[sel], s_dr, g[sel])
         bad = np.abs(e) > c.outlier_gate * np.sqrt(var)
         new = [int(i) for i in np.flatnonzero(bad) if int(i) not in self._outlier_set and int(i) not in self._regated]
         if not new:
+            return False
+        if len(new) > REGATE_MAX_FRACTION * n:
+            log.info("%d of %d bearings in the graph fail the gate at the estimate: the estimate, not they, "
+                     "is suspect; none refused", len(new), n)
             return False
         log.info("%d bearings in the graph fail the gate at the converged estimate: restarting without them",
                  len(new))
@@ -207,17 +224,11 @@ class GraphEstimatorRecovery:
         u, m = self.bearing_arrays()
         rows = self.bearings.array
         c = self.config
-        # a body-frame bearing's heading variance (records.measured_heading's): the start prior's on pose 0
-        heading_var = np.where(rows[:, 1] == 0, c.start_heading_std**2, c.odometry_heading_std**2)
-        sig = np.sqrt(rows[:, 4] ** 2 + np.where(rows[:, 3] > 0, heading_var, 0.0))
+        sig = np.sqrt(self._bearing_variances(rows))
         # bearings refused at a converged estimate (_regate) stay out
         idx = np.setdiff1d(np.arange(n), np.fromiter(self._regated, dtype=np.int64), assume_unique=True)
         # the gate's position term: each bearing's pose's dead-reckoning covariance
-        pcov = np.empty((n, 2, 2))
-        vehicles = rows[:, 0].astype(np.int64)
-        for v in np.unique(vehicles):
-            sel = vehicles == v
-            pcov[sel] = self._walks[int(v)].cum.array[rows[sel, 1].astype(np.int64)].reshape(-1, 2, 2)
+        pcov = self._dead_reckoning_covs(rows)
         try:
             starts = tuple(p for p in (x, self._entry_try[1] if self._entry_try else None) if p is not None)
             sol, kept = solve_source_gated(u[idx], m[idx], sig[idx], c.robust_loss, c.robust_k, c.outlier_gate,

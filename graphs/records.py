@@ -107,9 +107,9 @@ class EstimatorConfig:
 
 
 #: least bearing std the estimators model (rad; 0.2 arcsec, below any goniometer): a
-#: bearing claimed more precise is taken at this std. At 1e-8 rad its information (1e16 /
-#: rad^2) next to the odometry's std floor (factors.ODOMETRY_STD_FLOOR) left iSAM2's
-#: Cholesky indeterminate ("Indeterminate linear system")
+#: bearing claimed more precise is taken at this std, which keeps its information (1 /
+#: sigma^2) within what iSAM2's Cholesky factors beside the odometry's std floor
+#: (factors.ODOMETRY_STD_FLOOR)
 BEARING_STD_FLOOR = 1e-6
 
 

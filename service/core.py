@@ -126,6 +126,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         #: else the clock s it last caught up (-inf: never behind); set by service.daemon
         self.behind_until = lambda: -math.inf
         self.input_behind = False   # read at each tick: no new command to any vehicle while True
+        self.closing = False        # shutting down: a held round is journaled, nothing planned
         self.bearing_keys = PayloadKeys(config.bearing_key, config.vehicles) if config.bearing_key else None
         self._restore()
         if self.mission == Mission.IDLE and config.autostart:
@@ -186,7 +187,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         with the update, they make the plans a function of the journal (:meth:`_replan`)."""
         if self.mission != Mission.RUNNING:
             return {}
-        if self.input_behind:   # no plan while behind (:meth:`_can_plan`)
+        if self.input_behind or self.closing:   # no plan while behind or closing (:meth:`_can_plan`)
             return {}
         looking = {v for kind, v, _ev in self._staged if kind == "bearing"}
         return {str(vs.vehicle): list(vs.telemetry[-1]) for vs in self.vehicles.values()
@@ -324,6 +325,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         (the first round)."""
         return (vs.phase == Phase.IDLE and vs.link == Link.READY and vs.control == Control.SERVICE
                 and self.mission == Mission.RUNNING and bool(vs.telemetry) and not self.input_behind
+                and not self.closing
                 and self._looked(vs, now) and (blind or not vs.starved(self.config.max_moves_without_bearing))
                 and not (self.config.rounds and (self._staged or self._round_open(now, steps=False))))
 

@@ -177,7 +177,8 @@ class Recovery:
                 vs = self.vehicles.get(ev.vehicle)
                 if vs is not None:
                     vs.control, vs.control_reason = Control(p["control"]), p.get("reason", "")
-                    vs.blind_moves = 0   # handed back (a resume): its moves without a bearing count afresh
+                    if vs.control == Control.SERVICE:   # handed back (a resume): count afresh, as live
+                        vs.blind_moves = 0
                 continue
             if ev.kind == "mission":
                 self.mission, self.mission_reason = Mission(p["state"]), p.get("reason", "")

@@ -563,7 +563,7 @@ class VehicleControl:
         if not vs.clock_checked or self.input_behind:
             return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up
         if vs.own_change is not None:
-            if now - vs.own_change[2] <= self.config.heartbeat_timeout:
+            if self._waited(vs.own_change[2], now) <= self.config.heartbeat_timeout:
                 return   # its own HOLD (or disarm) is on the way: the last heartbeat predates it
             vs.own_change = None   # no heartbeat showed it: lost on the way, or refused
             self.counters["vehicle.own_change_unseen"] += 1
@@ -667,17 +667,18 @@ class VehicleControl:
         self.out.commands_sent()
 
     def _count_blind_afresh(self, vs: VehicleState, why: str) -> None:
-        """After a control event (journaled: a restore counts the same): its moves without a
-        bearing count from 0, and one held for want of bearings may move again."""
+        """After a control event handing it to the service (journaled: a restore counts the
+        same): its moves without a bearing count from 0, and one held for want of bearings
+        may move again."""
         vs.blind_moves = 0
         if vs.phase == Phase.NO_BEARINGS:
-            self._unhold(vs, why)
+            self._unhold(vs, why, "vehicle.unheld_by_resume")
 
-    def _unhold(self, vs: VehicleState, why: str) -> None:
-        """A vehicle held for want of bearings may move again (``why``): configured to GUIDED
-        at the next tick, then planned."""
+    def _unhold(self, vs: VehicleState, why: str, counter: str = "vehicle.bearings_back") -> None:
+        """A vehicle held for want of bearings may move again (``why``; counted under
+        ``counter``): configured to GUIDED at the next tick, then planned."""
         vs.phase, vs.last_command_wall, vs.configure_commands = Phase.IDLE, -math.inf, 0
-        self.counters["vehicle.bearings_back"] += 1
+        self.counters[counter] += 1
         log.info("vehicle %d: %s: moving again", vs.vehicle, why)
 
     def shutdown(self) -> None:
@@ -685,6 +686,7 @@ class VehicleControl:
         ``on_complete`` action, so none is left driving toward a target with nobody
         watching; the mission stays running in the journal and a restart resumes it. A round
         held open (``rounds``) is journaled first."""
+        self.closing = True    # a held round is journaled below without deciding anything
         if self.config.rounds and self._staged:
             self.flush(self.clock(), force=True)
         if self.mission in (Mission.RUNNING, Mission.PAUSED):

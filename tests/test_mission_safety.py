@@ -242,3 +242,35 @@ def test_health_is_degraded_and_autostart_waits_while_a_configured_vehicle_was_n
     finally:
         pair.b.close()
         pair.a.close()
+
+
+def test_its_own_hold_shown_only_after_a_backlog_is_still_its_own(tmp_path):
+    """stop, resume; the service then falls behind on its input for longer than
+    ``heartbeat_timeout`` (a burst holding the vehicle's heartbeats upstream): the time
+    behind does not count against the HOLD it expects (as for every other silence), so the
+    heartbeat that finally shows it is the service's own, not an operator's. Counted on
+    the wall clock, the expectation had expired and the vehicle was handed to an
+    "operator"."""
+    rig = Rovers(tmp_path, vehicles=(1,))
+    core = rig.core
+    caught_up = [-math.inf]
+    core.behind_until = lambda: caught_up[0]
+    try:
+        for _ in range(3):
+            rig.step(1)
+        vs = core.vehicles[1]
+        core.mission_command("stop")
+        core.mission_command("resume")
+        sent_at = rig.now
+        caught_up[0] = math.inf                      # behind from here
+        for _ in range(int(2 * core.config.heartbeat_timeout / 0.5)):
+            rig.now += 0.5
+            core.tick(rig.now)
+        caught_up[0] = rig.now                       # caught up: the held heartbeat arrives now
+        assert rig.now - sent_at > core.config.heartbeat_timeout
+        core.tick(rig.now)
+        rig.heartbeat(1, mode=HOLD, armed=True)      # the stop's HOLD, shown at last
+        assert vs.control == Control.SERVICE and core.counters["vehicle.paused_by_operator"] == 0
+        assert core.counters["vehicle.own_change_unseen"] == 0
+    finally:
+        rig.journal.close()
