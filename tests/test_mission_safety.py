@@ -139,6 +139,16 @@ def test_max_moves_without_bearing_is_validated(tmp_path, bad):
 
 # -- the service's own HOLD ------------------------------------------------------------------
 
+def _stopped_and_resumed(rig):
+    """Three steps of vehicle 1, then a stop and at once a resume (no heartbeat between):
+    (core, vehicle 1's state)."""
+    for _ in range(3):
+        rig.step(1)
+    rig.core.mission_command("stop")
+    rig.core.mission_command("resume")
+    return rig.core, rig.core.vehicles[1]
+
+
 @pytest.mark.parametrize("on_complete, shows", [("hold", {"mode": HOLD}), ("rtl", {"mode": RTL}),
                                                 ("disarm", {"armed": False})])
 def test_its_own_change_still_in_flight_at_a_resume_is_not_an_operator(tmp_path, on_complete, shows):
@@ -147,11 +157,7 @@ def test_its_own_change_still_in_flight_at_a_resume_is_not_an_operator(tmp_path,
     shows it is the service's own; GUIDED (and arming) follow, the mission goes on."""
     rig = Rovers(tmp_path, vehicles=(1,), on_complete=on_complete)
     try:
-        for _ in range(3):
-            rig.step(1)
-        core, vs = rig.core, rig.core.vehicles[1]
-        core.mission_command("stop")
-        core.mission_command("resume")
+        core, vs = _stopped_and_resumed(rig)
         rig.now += 0.05
         core.tick(rig.now)
         sent = len(rig.out.sent)
@@ -175,11 +181,7 @@ def test_its_own_change_still_in_flight_at_a_resume_is_not_an_operator(tmp_path,
 def test_an_operators_change_in_the_same_window_still_wins(tmp_path, operator):
     rig = Rovers(tmp_path, vehicles=(1,))
     try:
-        for _ in range(3):
-            rig.step(1)
-        core, vs = rig.core, rig.core.vehicles[1]
-        core.mission_command("stop")
-        core.mission_command("resume")
+        core, vs = _stopped_and_resumed(rig)
         rig.heartbeat(1, **{"mode": GUIDED, "armed": True, **operator})   # not what the service commanded
         assert vs.control == Control.OPERATOR and core.counters["vehicle.paused_by_operator"] == 1
         sent = len(rig.out.sent)
@@ -256,11 +258,7 @@ def test_its_own_hold_shown_only_after_a_backlog_is_still_its_own(tmp_path):
     caught_up = [-math.inf]
     core.behind_until = lambda: caught_up[0]
     try:
-        for _ in range(3):
-            rig.step(1)
-        vs = core.vehicles[1]
-        core.mission_command("stop")
-        core.mission_command("resume")
+        _core, vs = _stopped_and_resumed(rig)
         sent_at = rig.now
         caught_up[0] = math.inf                      # behind from here
         for _ in range(int(2 * core.config.heartbeat_timeout / 0.5)):
