@@ -28,7 +28,7 @@ from robustloc.errors import ObservabilityError
 from robustloc.graphs.factors import (azimuth_factor, bearing_noise, body_bearing_factor, odometry_factor,
                                       robust_loss, robust_weight)
 from robustloc.graphs.keys import SOURCE_KEY, pose_key
-from robustloc.graphs.models import wrap_angle
+from robustloc.graphs.models import azimuth, azimuth_gradient, wrap_angle
 
 #: ranges of the hypotheses along each reference bearing line, in units of the path's extent
 HYPOTHESIS_RANGES = np.geomspace(1e-2, 1e4, 49)
@@ -201,8 +201,7 @@ def solve_source_gated(positions, azimuths, sigmas, loss: str = "none", k: float
     def gate_z(src: np.ndarray, z: np.ndarray) -> np.ndarray:
         if position_cov is None:
             return z
-        d = src - u
-        g = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.maximum(np.sum(d * d, axis=1), 1e-300)[:, None]
+        g = azimuth_gradient(src, u)
         return z * sig / np.sqrt(sig * sig + np.einsum("ki,kij,kj->k", g, position_cov, g))
 
     z_all = sol.z
@@ -212,8 +211,7 @@ def solve_source_gated(positions, azimuths, sigmas, loss: str = "none", k: float
             break
         keep = new
         sol = solve_source(u[keep], m[keep], sig[keep], loss, k, extra=(sol.source,), refine=refine)
-        d = sol.source - u
-        z_all = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - m) / sig
+        z_all = wrap_angle(azimuth(sol.source, u) - m) / sig
     return SourceSolution(sol.source, sol.chi2, sol.info, z_all, sol.hypotheses), keep
 
 

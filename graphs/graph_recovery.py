@@ -163,7 +163,7 @@ class GraphEstimatorRecovery:
         e = wrap_angle(azimuth(self._source, u) - m)
         g = azimuth_gradient(self._source, u)
         h = np.concatenate([-g, g], axis=1)
-        # and the bearing's pose's own dead-reckoning covariance: a pose that left the window
+        # the bearing's own pose's dead-reckoning covariance too: a pose that left the window
         # keeps the estimate it had then, which later bearings on the source do not move
         var = self._bearing_variances(rows) + np.einsum("ki,kij,kj->k", g, self._dead_reckoning_covs(rows), g)
         vehicles = rows[:, 0].astype(np.int64)
