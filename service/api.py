@@ -160,7 +160,8 @@ class ServiceApi:
                 raise ConfigError(f"cannot pause a {self.mission} mission")
             self._set_mission(Mission.PAUSED, "request")
         elif command == "stop":
-            self._set_mission(Mission.STOPPED, "request")
+            if self.mission != Mission.COMPLETED:   # a completed mission stays so: nothing is left to stop
+                self._set_mission(Mission.STOPPED, "request")
         else:
             self.reject("mission", f"unknown mission command {command!r}")
             raise ConfigError(f"unknown mission command {command!r}: use start, pause, resume, stop or status")

@@ -53,6 +53,11 @@ def test_get_returns_each_queryable_under_its_own_key_and_the_latest_estimate_an
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
             assert got.wait(10), "a late advanced subscriber got no estimate"
             sub.undeclare()
+            # a completed mission stays completed: a stop changes nothing, a resume is refused
+            ask = keys.service_queryable("robustloc", "mission")
+            after = {c: [json.loads(r.ok.payload.to_bytes()) for r in
+                         client.get(ask, payload=json.dumps({"command": c}).encode(), timeout=5.0) if r.ok]
+                     for c in ("stop", "resume")}
         m.stop_sims()
     finally:
         m.close()
@@ -67,6 +72,8 @@ def test_get_returns_each_queryable_under_its_own_key_and_the_latest_estimate_an
     assert Plan.from_bytes(plan[keys.plan("robustloc")]) == m.plans[-1]
     assert other_vehicle == {}
     assert Estimate.from_bytes(late[0]) == m.estimates[-1]
+    assert after["stop"][0]["ok"] and after["stop"][0]["mission"]["state"] == "completed", after
+    assert not after["resume"][0]["ok"] and "already completed" in after["resume"][0]["error"], after
 
 
 def test_serve_honours_zenoh_config_and_says_what_it_waits_for(tmp_path):
