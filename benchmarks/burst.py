@@ -11,9 +11,11 @@ sessions in one process share Zenoh's runtime threads, and a burst then stalls b
 noise) are put by a BLOCK publisher on the *rover's* session: its MAVLink frames, the
 heartbeat among them, share that link with the burst. ``--heartbeat-timeout`` 1.5 s.
 
-Runs ``--rounds`` alternating pairs, each against a fresh service and rover: ``per256``
-(the worker takes at most 256 inputs before an update, as it used to) and ``batched``
-(``DRAIN_BATCH``: a backlog goes into one update). Per run: bearings drained per second
+Runs ``--rounds`` alternating pairs, each against a fresh service and rover: ``shallow``
+(an input queue of 4 096 inputs, as it used to be: the burst overfills it and Zenoh pushes
+back on the rover's session) and ``deep`` (the service's queue, ``MAX_QUEUE`` inputs and
+``MAX_QUEUE_BYTES``: the burst waits in it); both take ``DRAIN_BATCH`` inputs an update.
+Per run: bearings drained per second
 (from the first put to the last accepted), the longest gap between two vehicle
 heartbeats as they reached the service, whether the vehicle was declared lost (the
 liveness rule of the service: silence not counted while it is behind, at most
@@ -21,8 +23,8 @@ liveness rule of the service: silence not counted while it is behind, at most
 the last heartbeat heard: the rule before), samples the service dropped, bearings lost in
 transit (published − journaled: Zenoh closes a link whose BLOCK put waited 5 s), samples
 that waited for room (``pushed_back``), estimator updates and the longest. Last, one JSON
-line: ``{"per256_drain_per_s", "batched_drain_per_s", "drain_ratio", "per256_...",
-"batched_...": heartbeat_gap_max_s, heartbeat_lost, lost_without_grace, dropped,
+line: ``{"shallow_drain_median", "deep_drain_median", "drain_ratio", "shallow_...",
+"deep_...": heartbeat_gap_max_s, heartbeat_lost, lost_without_grace, dropped,
 lost_in_transit, pushed_back, updates, update_ms_max}`` of each mode's run with the
 (lower) median drain rate, and the medians.
 """
@@ -49,7 +51,7 @@ from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.service.config import ServiceConfig
-from robustloc.service.daemon import DRAIN_BATCH, Service
+from robustloc.service.daemon import MAX_QUEUE, MAX_QUEUE_BYTES, InputQueue, Service
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
@@ -87,7 +89,11 @@ def rover_process(endpoint: str, seed: int) -> None:
     b.close()
 
 
-def run_once(n: int, steps: int, drain: int, seed: int) -> dict:
+#: the input queue's depth before it was made deep (inputs)
+SHALLOW_QUEUE = 4096
+
+
+def run_once(n: int, steps: int, queue_items: int, seed: int) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     tmp = Path(tempfile.mkdtemp(prefix="robustloc-burst-"))
     a = open_session(ZenohSettings(listen=(endpoint,)))
@@ -98,8 +104,9 @@ def run_once(n: int, steps: int, drain: int, seed: int) -> dict:
     try:
         if rover.stdout.readline().strip() != "ready":
             raise SystemExit("the rover process did not start")
-        with Service(config, session=a) as svc:
-            svc.drain_batch = drain
+        svc = Service(config, session=a)
+        svc._queue = InputQueue(queue_items, MAX_QUEUE_BYTES)
+        with svc:
             core = svc.core
             if not wait(lambda: core.vehicles[1].steps >= steps, 60 + 2 * steps):
                 raise SystemExit(f"the mission made {core.vehicles[1].steps} of {steps} steps")
@@ -183,8 +190,8 @@ def main() -> None:
         return
     if args.bearings < 1 or args.steps < 1 or args.rounds < 1:
         ap.error("--bearings, --steps and --rounds must be at least 1")
-    runs = alternating(args.rounds, {"per256": lambda r: run_once(args.bearings, args.steps, 256, 3 + r),
-                                     "batched": lambda r: run_once(args.bearings, args.steps, DRAIN_BATCH, 3 + r)})
+    runs = alternating(args.rounds, {"shallow": lambda r: run_once(args.bearings, args.steps, SHALLOW_QUEUE, 3 + r),
+                                     "deep": lambda r: run_once(args.bearings, args.steps, MAX_QUEUE, 3 + r)})
     print(f"machine: {platform.machine()} python {platform.python_version()}; {args.bearings} bearings on the "
           f"rover's session after {args.steps} steps; {args.rounds} alternating round(s)")
     for mode, rs in runs.items():
@@ -195,9 +202,9 @@ def main() -> None:
                   f"longest {r['update_ms_max']} ms")
     med = {m: sorted(rs, key=lambda r: r["drain_per_s"])[(len(rs) - 1) // 2] for m, rs in runs.items()}
     line = {"bearings": args.bearings, "steps": args.steps, "rounds": args.rounds,
-            "drain_ratio": round(med["batched"]["drain_per_s"] / max(med["per256"]["drain_per_s"], 1), 2),
-            "per256_drain_median": statistics.median(r["drain_per_s"] for r in runs["per256"]),
-            "batched_drain_median": statistics.median(r["drain_per_s"] for r in runs["batched"])}
+            "drain_ratio": round(med["deep"]["drain_per_s"] / max(med["shallow"]["drain_per_s"], 1), 2),
+            "shallow_drain_median": statistics.median(r["drain_per_s"] for r in runs["shallow"]),
+            "deep_drain_median": statistics.median(r["drain_per_s"] for r in runs["deep"])}
     for mode, r in med.items():
         line.update({f"{mode}_{k}": v for k, v in r.items()})
     print(json.dumps(line))

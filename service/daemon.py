@@ -60,10 +60,19 @@ log = logging.getLogger(__name__)
 
 WORKER_TICK = 0.05       # s between periodic checks
 WATCHDOG = 2.0           # s: heartbeat stops if the worker has not looped for this long
-MAX_QUEUE = 4096         # inputs waiting for the worker: 0.25 s of a full-rate burst (bounded memory; beyond it Zenoh pushes back)
+#: inputs waiting for the worker, and their bytes (each input's payloads plus INPUT_OVERHEAD):
+#: the queue is full at either bound, and beyond it Zenoh pushes back. Deep enough that a
+#: camera replaying its buffer (tens of thousands of bearings) waits here, where the vehicle's
+#: heartbeat goes on being heard, rather than upstream, where a sender's blocked put ends in
+#: Zenoh closing its link; bounded in bytes whatever the inputs' size (64 KiB payloads too)
+MAX_QUEUE = 65536
+MAX_QUEUE_BYTES = 32 << 20
+INPUT_OVERHEAD = 512     # bytes counted for an input beside its payloads (the tuple, a decoded MAVLink message)
 #: inputs the worker takes off the queue before the periodic work, so a backlog goes into
 #: one estimator update (whose cost is mostly per update, not per bearing)
-DRAIN_BATCH = MAX_QUEUE
+DRAIN_BATCH = 4096
+#: bearings Zenoh's channel holds for the pump thread (see Service._pump_bearings)
+BEARING_CHANNEL = 4096
 ENQUEUE_POLL = 0.1       # s between a waiting callback's checks that the worker still drains (else it drops)
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
@@ -81,6 +90,35 @@ def zenoh_settings(config: ServiceConfig) -> ZenohSettings:
 def _published_key(prefix: str, topic: str) -> str:
     return {"estimate": keys.estimate, "plan": keys.plan, "diagnostics": keys.diagnostics}[topic](prefix)
 
+
+
+class InputQueue(queue.Queue):
+    """The worker's input queue, bounded in inputs (``maxsize``) and in bytes (``max_bytes``:
+    each input's bytes payloads plus INPUT_OVERHEAD): full at either bound, so what it holds
+    is bounded whatever the inputs' size. An input larger than the byte bound still goes in
+    when the queue is empty (nothing waits forever)."""
+
+    def __init__(self, maxsize: int, max_bytes: int) -> None:
+        super().__init__(maxsize)
+        self.max_bytes = int(max_bytes)
+        self.bytes = 0
+
+    @staticmethod
+    def cost(item: tuple) -> int:
+        return INPUT_OVERHEAD + sum(len(x) for x in item if isinstance(x, (bytes, bytearray)))
+
+    def _put(self, item: tuple) -> None:
+        super()._put(item)
+        self.bytes += self.cost(item)
+
+    def _get(self) -> tuple:
+        item = super()._get()
+        self.bytes -= self.cost(item)
+        return item
+
+    def _qsize(self) -> int:   # what put's full test reads: full at the byte bound too
+        n = len(self.queue)
+        return max(n, self.maxsize) if n and self.bytes >= self.max_bytes else n
 
 class _ZenohOutputs:
     def __init__(self, service: "Service") -> None:
@@ -136,11 +174,12 @@ class Service:
         self.links: dict[int, MavlinkLink] = {}
         self.publishers: dict[str, Any] = {}
         self._subs: list[Any] = []
+        self._pumps: list[threading.Thread] = []
         self._queryables: list[Any] = []
         #: every key the service answers gets on, in declaration order (see _refused_wildcard_write)
         self._query_keys: list[zenoh.KeyExpr] = []
         self._token = None
-        self._queue: queue.Queue = queue.Queue(maxsize=MAX_QUEUE)
+        self._queue: queue.Queue = InputQueue(MAX_QUEUE, MAX_QUEUE_BYTES)
         self._stop = threading.Event()
         self._stopped = threading.Event()
         self._alive = time.monotonic()
@@ -202,10 +241,14 @@ class Service:
             # history + recovery: bearings the vehicles published while this service was down
             # (or a link was cut) are fetched from their publishers' caches; the core skips
             # those already in the journal (bearing.already_journaled)
-            self._subs.append(zenoh.ext.declare_advanced_subscriber(
-                self.session, f"{p}/*/bearing", self._on_bearing,
+            bearings = zenoh.ext.declare_advanced_subscriber(
+                self.session, f"{p}/*/bearing", zenoh.handlers.FifoChannel(BEARING_CHANNEL),
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
-                recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True))
+                recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+            self._subs.append(bearings)
+            pump = threading.Thread(target=self._pump_bearings, args=(bearings,), name="service-bearings", daemon=True)
+            pump.start()
+            self._pumps.append(pump)
             for name in keys.SERVICE_QUERYABLES:
                 self._declare_queryable(keys.service_queryable(p, name), lambda q, name=name: self._on_query(name, q))
             self._token = self.session.liveliness().declare_token(keys.liveliness_service(p))
@@ -247,6 +290,9 @@ class Service:
             except zenoh.ZError:
                 pass
         self._queryables, self._subs, self._query_keys = [], [], []
+        for t in self._pumps:   # their channels ended with the subscribers
+            t.join(5)
+        self._pumps = []
         if self._token is not None:
             try:
                 self._token.undeclare()
@@ -426,8 +472,7 @@ class Service:
         with self._push_lock:
             self._waiting += 1
             self.pushed_back += 1
-            if self._behind_since is None:
-                self._behind_since = time.monotonic()
+        self._fell_behind()
         try:
             while True:
                 try:
@@ -441,11 +486,18 @@ class Service:
             with self._push_lock:
                 self._waiting -= 1
 
+    def _fell_behind(self) -> None:
+        """The service is behind from now (unless it already was)."""
+        with self._push_lock:
+            if self._behind_since is None:
+                self._behind_since = time.monotonic()
+
     def behind_until(self) -> float:
-        """math.inf while the service is behind on its input (a callback waited for room
-        in the queue since the worker last found it empty: inputs may be waiting upstream,
-        a vehicle's heartbeat among them), else the monotonic s it last caught up after
-        being behind (-inf if it never was)."""
+        """math.inf while the service is behind on its input (since the worker last found
+        its queue empty, a callback waited for room in it, inputs may then be waiting
+        upstream, a vehicle's heartbeat among them; or the worker took a whole batch and
+        found more), else the monotonic s it last caught up after being behind (-inf if
+        it never was)."""
         return math.inf if self._behind_since is not None else self._caught_up
 
     def _caught_up_now(self) -> None:
@@ -478,6 +530,15 @@ class Service:
             vehicle = -1
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
         self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter(), attachment))
+
+    def _pump_bearings(self, subscriber) -> None:
+        """Move bearings from the subscriber's channel to the worker's queue until it is
+        undeclared (its channel then ends)."""
+        try:
+            for sample in subscriber.handler:
+                self._on_bearing(sample)
+        except zenoh.ZError:
+            pass
 
     def _on_query(self, name: str, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -515,6 +576,8 @@ class Service:
                             self._caught_up_now()
                             break
                         self._handle(core, item, time.monotonic())
+                    else:
+                        self._fell_behind()   # a whole batch and more queued: behind until it drains
                 core.tick(time.monotonic())
                 # inputs first: the snapshot waits for a quiet moment (at most SNAPSHOT_AGE s)
                 if self._queue.empty() or time.monotonic() - self._refreshed > SNAPSHOT_AGE:

@@ -15,6 +15,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 import zenoh
 from conftest import ZenohPair, free_port, journal_event_count, open_zenoh_pair, query_json, wait_until
 from test_faults_reboot import Rovers
@@ -24,12 +25,14 @@ from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
 from robustloc.bridges.zenoh_session import ZenohSettings, make_config, open_session
 from robustloc.service.config import ServiceConfig
+from robustloc.service import daemon
 from robustloc.service.daemon import Service
 from robustloc.service.journal import open_existing
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
-BURST = 12_000   # bearings: three queues' worth
+BURST = 12_000   # bearings: three batches' worth (DRAIN_BATCH), or six queues' of SHALLOW
+SHALLOW = 2048   # inputs: a queue the burst overfills, so that it pushes back
 
 
 def open_pair() -> ZenohPair:
@@ -59,11 +62,17 @@ def burst_bearings(svc: Service, n: int, sensor: str = "burst") -> list[bytes]:
                     sensor=sensor, seq=1 + i).to_bytes() for i, e in enumerate(noise)]
 
 
-def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing(tmp_path):
+@pytest.mark.parametrize("shallow", [False, True], ids=["deep-queue", "pushing-back"])
+def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing(tmp_path, monkeypatch, shallow):
     """12 000 bearings put by a BLOCK publisher on the SITL's own session while the mission
-    runs: the heartbeat is held back behind them, yet the vehicle is not lost; every
-    bearing is accepted and journaled once, none dropped; the queue really pushed back;
-    no target went out while the service was behind; the mission goes on afterwards."""
+    runs: the vehicle is not lost; every bearing is accepted and journaled once, none
+    dropped; the service is behind while more than a batch waits, and no target went out
+    then; the mission goes on afterwards. The default queue holds the burst (nothing
+    pushes back, so the heartbeat is not held back upstream); a queue of SHALLOW inputs
+    really pushes back (on the thread that moves bearings out of Zenoh's channel, and once
+    that channel is full, upstream)."""
+    if shallow:
+        monkeypatch.setattr(daemon, "MAX_QUEUE", SHALLOW)
     pair = open_pair()
     config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
                            heartbeat_timeout=1.5)
@@ -91,10 +100,17 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
             saw_behind = threading.Event()
             watching = threading.Event()
 
+            heard_gaps = [0.0]   # s between the heartbeats' arrivals while the burst drains
+
             def watch() -> None:
+                last = svc._heard.get(1)
                 while not watching.is_set():
                     if svc.behind_until() == math.inf:
                         saw_behind.set()
+                    now = svc._heard.get(1)
+                    if now != last:
+                        heard_gaps.append(now - last)
+                        last = now
                     watching.wait(0.002)
 
             watcher = threading.Thread(target=watch, daemon=True)
@@ -104,7 +120,10 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
             assert wait_until(lambda: c["bearing.accepted"] - accepted >= BURST, 120), c["bearing.accepted"] - accepted
             watching.set()
             watcher.join(5)
-            assert svc.pushed_back > 0 and saw_behind.is_set(), "the burst never filled the queue: nothing tested"
+            assert saw_behind.is_set(), "the service was never behind: nothing tested"
+            assert (svc.pushed_back > 0) == shallow, svc.pushed_back
+            if not shallow:   # the SITL beats at 1 Hz: nothing held its heartbeat back upstream
+                assert max(heard_gaps) < 3.0, heard_gaps
             assert c["vehicle.heartbeat_lost"] == 0
             assert svc.dropped == 0
             assert not any(k.startswith("rejected.") for k in c), {k: v for k, v in c.items() if k.startswith("rejected.")}
@@ -114,7 +133,7 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
             assert behind_targets and not any(behind_targets), "a target went out while the service was behind"
             state = query_json(pair.a, keys.service_queryable("robustloc", "state"))
             assert state["dropped"] == 0 and state["pushed_back"] == svc.pushed_back and state["behind"] is False
-            assert svc.core.diagnostics().counters["queue.pushed_back"] == svc.pushed_back
+            assert svc.core.diagnostics().counters.get("queue.pushed_back", 0) == svc.pushed_back
             pub.undeclare()
         with open_existing(str(tmp_path / "j.db")) as j:
             burst = [ev for ev in j.events() if ev.kind == "bearing" and ev.payload.get("sensor") == "burst"]
