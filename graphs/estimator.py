@@ -594,13 +594,19 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
                                     len(self.bearings), ms, failure)
         # before entry: the last source-only maximum likelihood of the entry test once its
         # range is bounded on both sides at 1 sigma (poses at dead reckoning; the
-        # pseudo-linear estimate is biased short at long range), else the pseudo-linear
-        # estimate, which unlike the best of several range hypotheses moves continuously
-        # with the data; either is what the planner plans on
+        # pseudo-linear estimate is biased short at long range), with its covariance; else
+        # the pseudo-linear estimate, which unlike the best of several range hypotheses
+        # moves continuously with the data, with an unknown (infinite) covariance: U U^T at
+        # that estimate, or the information of a few bearings at a short maximum
+        # likelihood, is evaluated where the bearings' information is overstated (a
+        # centimetre ellipse ten metres from the source). Either estimate is what the
+        # planner plans on; it reads no covariance before entry
         x, cov, why = self.observability()
         t = self._entry_try
         if t is not None and t[4]:
             x, cov = np.asarray(t[1], dtype=float).copy(), np.asarray(t[2], dtype=float).copy()
+        elif x is not None:
+            cov = np.full((2, 2), np.inf)
         return EstimateSnapshot(self.step, x, cov, poses, False, reason or why, len(self.bearings), ms, failure)
 
     # -- queries -------------------------------------------------------------------------

@@ -91,8 +91,9 @@ def test_nees_band_at_every_checkpoint(name, n):
     assert all(1.0 <= m <= 4.0 for m in means), np.round(means, 2)
 
 
-def drive(est, steps, seed=0, inject=None, source=np.array([0.0, 1.0])):
-    """Paper circle; ``inject = (step, offset)`` adds one extra bearing ``offset`` rad off."""
+def drive(est, steps, seed=0, inject=None, source=np.array([0.0, 1.0]), each=None):
+    """Paper circle; ``inject = (step, offset)`` adds one extra bearing ``offset`` rad off;
+    ``each(est, snapshot)`` after every update."""
     rng = np.random.default_rng(seed)
     u = np.zeros(2)
     est.add_vehicle(1, (0.0, 0.0, 0.0))
@@ -107,6 +108,8 @@ def drive(est, steps, seed=0, inject=None, source=np.array([0.0, 1.0])):
         if inject is not None and k == inject[0]:
             est.add_bearing(1, wrap_angle(azimuth(source, u) + inject[1]))
         snaps.append(est.update())
+        if each is not None:
+            each(est, snaps[-1])
     return snaps
 
 
@@ -470,3 +473,32 @@ def test_bearings_far_more_precise_than_the_odometry_enter_the_source_early(scal
         first = next((k for k, row in enumerate(rows) if row[io]), None)
         assert first is not None and first < 10, (run, first)
         assert all(row[io] and math.isfinite(row[ie]) for row in rows[first:]), run
+
+
+def test_before_entry_the_published_covariance_is_unknown_unless_the_range_is_bounded():
+    """A source 10 times the paper's range: for many steps the provisional estimate (the
+    pseudo-linear one, biased short) is metres off. Its covariance is then unknown
+    (infinite), not the paper's U U^T at that estimate, which claims centimetres there
+    (negative control: the Mahalanobis distance of the error under it, measured above 1e5);
+    a finite covariance before entry is the maximum likelihood's once its range profile
+    bounds the range at 1 sigma."""
+    src = np.array([0.0, 10.0])
+    seen = {"provisional": 0, "bounded": 0, "worst_paper": 0.0}
+
+    def check(est, s):
+        if s.observable or s.source is None:
+            return
+        seen["provisional"] += 1
+        if np.all(np.isfinite(s.source_cov)):   # only the bounded maximum likelihood, with its own covariance
+            assert est._entry_try is not None and est._entry_try[4], s.reason
+            assert np.array_equal(s.source, est._entry_try[1]) and np.array_equal(s.source_cov, est._entry_try[2])
+            seen["bounded"] += 1
+        _x, paper, _why = est.observability()
+        if paper is not None and np.all(np.isfinite(paper)):
+            e = s.source - src
+            seen["worst_paper"] = max(seen["worst_paper"], float(e @ np.linalg.solve(paper, e)))
+
+    for seed in range(3):
+        drive(E.GraphEstimator(), 60, seed=seed, source=src, each=check)
+    assert seen["provisional"] > 30 and seen["provisional"] > seen["bounded"]
+    assert seen["worst_paper"] > 1e5, seen

@@ -185,7 +185,8 @@ def _validate(obj: dict, name: str) -> None:
 
 
 def test_serve_hook_streams_every_channel_with_payloads_that_decode(tmp_path):
-    m = Mission(tmp_path, steps=8, plan_candidates=fx.FAN_CANDIDATES)   # as serve --foxglove sets it
+    # long enough for the source to enter: before, its covariance is unknown (no ellipse)
+    m = Mission(tmp_path, steps=60, plan_candidates=fx.FAN_CANDIDATES)   # as serve --foxglove sets it
     view = fx.FoxgloveView(0, record=tmp_path / "live.mcap")
     client = None
     try:
