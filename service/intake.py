@@ -23,6 +23,7 @@ from robustloc.service.vehicles import Link, Mission, Phase, VehicleState, beari
 
 FUTURE_TOLERANCE = 5.0  # s a bearing may lead the vehicle's newest telemetry before it is refused
 HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
+HOLD_LEAD = 0.1         # s a bearing may still lead the newest telemetry at HOLD_TIMEOUT and be staged
 MAX_EARLY = 256         # bearings kept per vehicle before its first position
 MIN_MOVE = 1e-3         # fraction of a step below which telemetry jitter is not a move (no odometry)
 MAX_PAYLOAD = 64 * 1024  # bytes of a bearing or request payload; larger ones are refused unparsed
@@ -158,8 +159,21 @@ class BearingIntake:
             return
         keep = []
         for wall, b in sorted(vs.held, key=lambda wb: wb[1].time):
-            if b.time <= vs.telemetry_time + 1e-9 or force or now - wall > HOLD_TIMEOUT:
+            if b.time <= vs.telemetry_time + 1e-9 or force:
                 self._stage(vs, b)
+            elif now - wall > HOLD_TIMEOUT:
+                # still ahead of the telemetry: staged, it would put the vehicle's newest pose
+                # (the association point of every sensor of the vehicle) at a time no sample
+                # has reached, so its other bearings would go onto that stale pose or be refused
+                # as out of order; only a lead within HOLD_LEAD (clock jitter) is staged
+                lead = b.time - vs.telemetry_time
+                if lead > HOLD_LEAD:
+                    self.counters["bearing.ahead_of_telemetry"] += 1
+                    self.reject("bearing", f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp still "
+                                           f"{_seconds(lead)} s ahead of its telemetry after {HOLD_TIMEOUT} s "
+                                           f"(> {HOLD_LEAD} s): refused")
+                else:
+                    self._stage(vs, b)
             else:
                 keep.append((wall, b))
         vs.held = keep

@@ -232,3 +232,34 @@ def test_a_config_trial_does_not_pay_for_the_estimators_range_floor(tmp_path, mo
         assert core.config.criterion == "adaptive-d" and calls == [1]
     finally:
         journal.close()
+
+
+def test_a_bearing_still_ahead_of_the_telemetry_at_its_hold_timeout_moves_no_pose(tmp_path):
+    """A bearing stamped 2 s ahead of the vehicle's telemetry is held, and refused (counted)
+    when it is still ahead at HOLD_TIMEOUT: it never puts the newest pose in the future, so
+    the vehicle's own bearings after it each get the pose at their time, none refused."""
+    from robustloc.service.intake import HOLD_TIMEOUT
+
+    core, journal = _core(tmp_path)     # telemetry at 1.0 s, at (0, 0)
+    try:
+        mav = _mav(1)
+        core.handle_bearing_payload(1, _b(3.0, 0.4, 1), 10.0)     # 2 s ahead: held
+        assert core.counters["bearing.held"] == 1
+        wall = 10.0
+        for k in range(1, 16):      # the rover moves 1 cm per 0.1 s; its sensor's bearing each sample
+            t, wall = 1.0 + 0.1 * k, 10.0 + 0.1 * k
+            core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), 0.01 * k, 0.0,
+                                                                              0, 0, 0, 0)), wall)
+            core.handle_bearing_payload(1, _b(t, 0.5 + 0.01 * k, 100 + k), wall)
+            core.flush(wall)
+        assert wall - 10.0 > HOLD_TIMEOUT
+        assert core.counters["bearing.ahead_of_telemetry"] == 1 and core.counters["rejected.bearing"] == 1
+        assert "ahead of its telemetry" in core.rejections[-1]["reason"]
+        assert not core.vehicles[1].held
+        rows = [(e.payload["seq"], e.payload["pose_index"], e.payload["time"]) for e in journal.events(("bearing",))]
+        assert [s for s, _k, _t in rows] == list(range(101, 116))       # every own bearing, not the future one
+        poses = [k for _s, k, _t in rows]
+        assert poses == sorted(set(poses)), "own bearings share a stale pose"
+        assert max(core.vehicles[1].pose_times.array) < 2.6      # no pose at the future time
+    finally:
+        journal.close()
