@@ -53,6 +53,17 @@ def bearing(prefix: str, vehicle: int) -> str:
     return f"{vehicle_root(prefix, vehicle)}/bearing"
 
 
+def bearing_vehicle(prefix: str, key: str) -> int:
+    """The vehicle of a bearing key: ``key`` must be exactly :func:`bearing` of ``prefix``
+    and a vehicle (canonical decimal 1..255, no sign, space or leading zero), so a key an
+    access-control rule on ``<prefix>/<vehicle>/bearing`` does not match is no vehicle's."""
+    chunk = key[len(prefix) + 1:-len("/bearing")]
+    if chunk.isascii() and chunk.isdigit() and 1 <= int(chunk) <= 255 and key == bearing(prefix, int(chunk)):
+        return int(chunk)
+    raise InputError(f"bearing on {key[:80]!r}: not a vehicle's bearing key "
+                     f"(expected {check_prefix(prefix)}/<vehicle 1..255>/bearing)")
+
+
 def camera(prefix: str, vehicle: int) -> str:
     """Encoded camera frames (see :func:`robustloc.bridges.frames.encode_frame`)."""
     return f"{vehicle_root(prefix, vehicle)}/camera"

@@ -522,12 +522,11 @@ class Service:
             self._enqueue(("station", vehicle, msg))
 
     def _on_bearing(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        parts = key.split("/")
-        try:
-            vehicle = int(parts[-2])
-        except (ValueError, IndexError):
-            vehicle = -1
+        try:   # only the canonical key is a vehicle's (an ACL on it is not sidestepped by "01")
+            vehicle = keys.bearing_vehicle(self.config.prefix, str(sample.key_expr))
+        except InputError as exc:
+            self._enqueue(("refused", "bearing", str(exc)))
+            return
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
         self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter(), attachment))
 

@@ -59,6 +59,9 @@ class BearingIntake:
         except MessageError as exc:
             self.reject("bearing", f"undecodable: {exc}")
             return
+        if key_vehicle is not None and key_vehicle != b.vehicle:
+            self.reject("bearing", f"vehicle {b.vehicle} published on vehicle {key_vehicle}'s key")
+            return
         vs = self.vehicles.get(b.vehicle)
         if vs is None:
             self.reject("bearing", f"unknown vehicle {b.vehicle}")
@@ -69,9 +72,6 @@ class BearingIntake:
         if self.mission == Mission.COMPLETED:
             self.reject("bearing", f"mission completed ({self.mission_reason}): bearing of vehicle {b.vehicle} "
                                    "not used", publish=False)
-            return
-        if key_vehicle is not None and key_vehicle != b.vehicle:
-            self.reject("bearing", f"vehicle {b.vehicle} published on vehicle {key_vehicle}'s key")
             return
         if b.clock == "unix":
             self._check_unix_bearing(vs, b, now)

@@ -126,6 +126,21 @@ def test_estimate_missing_observable_and_bad_pose():
         Estimate.from_bytes(json.dumps(obj))
 
 
+@pytest.mark.parametrize("key, vehicle", [("robustloc/1/bearing", 1), ("robustloc/255/bearing", 255),
+                                           ("fleet/a/7/bearing", 7)])
+def test_a_canonical_bearing_key_names_its_vehicle(key, vehicle):
+    assert keys.bearing_vehicle(key.rsplit("/", 2)[0], key) == vehicle
+
+
+@pytest.mark.parametrize("key", ["robustloc/01/bearing", "robustloc/+1/bearing", "robustloc/ 1/bearing",
+                                 "robustloc/1.0/bearing", "robustloc/0/bearing", "robustloc/256/bearing",
+                                 "robustloc/\u0661/bearing", "robustloc/1/2/bearing", "x/robustloc/1/bearing",
+                                 "robustloc/1/bearing/x", "robustloc/bearing", "robustlocX1/bearing"])
+def test_any_other_bearing_key_is_no_vehicles(key):
+    with pytest.raises(InputError, match="not a vehicle's bearing key"):
+        keys.bearing_vehicle("robustloc", key)
+
+
 def test_decode_message_unknown_type():
     with pytest.raises(MessageError, match="unknown message type"):
         decode_message(b'{"type":"weather","schema":1}')

@@ -360,7 +360,7 @@ def test_a_flood_of_refused_bearings_is_cheap_counted_exactly_and_each_reason_sh
             assert len(diags) <= 3 + elapsed / DIAGNOSTICS_INTERVAL, (len(diags), elapsed)
             assert diags[0].counters["rejected.bearing"] == 1 and diags[0].suppressed == {}   # the first at once
             reasons = {r.reason for d in diags for r in d.last_rejections}
-            for shown in ("undecodable", "unknown vehicle 77", "vehicle 2 published on vehicle 1's key"):
+            for shown in ("undecodable", "vehicle 77 published on vehicle 1's key", "vehicle 2 published on vehicle 1's key"):
                 assert any(r.startswith(shown) for r in reasons), (shown, reasons)
             suppressed = sum(d.suppressed.get("bearing", 0) for d in diags)
             assert n - len(diags) <= suppressed <= n - 1
@@ -370,6 +370,43 @@ def test_a_flood_of_refused_bearings_is_cheap_counted_exactly_and_each_reason_sh
             link.close()
     finally:
         sub.undeclare()
+        pair.b.close()
+        pair.a.close()
+
+
+def test_only_the_canonical_bearing_key_is_a_vehicles_key(tmp_path):
+    """Vehicle 1's bearing on ``robustloc/01/bearing``, ``+1``, `` 1``, ``1.0`` (keys an ACL
+    on ``robustloc/1/bearing`` does not match) is refused with one counted reason naming the
+    key, never journaled as vehicle 1's; vehicle 2's on vehicle 1's key says they disagree
+    (not ``unknown vehicle 2``); the same bearing on the canonical key is used."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0)
+    try:
+        with Service(config, session=pair.a) as svc:
+            link = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
+            link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
+            link.send(link.mav.local_position_ned_encode(1000, 0.0, -0.5, 0, 0, 0, 0))
+            link.send(link.mav.local_position_ned_encode(2000, 0.0, -0.5, 0, 0, 0, 0))
+            assert wait_until(lambda: svc.core.vehicles[1].registered, 10)
+            odd = ["robustloc/01/bearing", "robustloc/+1/bearing", "robustloc/ 1/bearing", "robustloc/1.0/bearing"]
+            for i, key in enumerate(odd):
+                pair.b.put(key, Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world", sigma=0.1,
+                                        seq=i).to_bytes())
+            pair.b.put(keys.bearing("robustloc", 1), Bearing(vehicle=2, time=1.5, azimuth=0.5, frame="world",
+                                                             sigma=0.1, seq=9).to_bytes())
+            pair.b.put(keys.bearing("robustloc", 1), Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world",
+                                                             sigma=0.1, seq=10).to_bytes())
+            state_key = keys.service_queryable("robustloc", "state")
+            assert wait_until(lambda: query_json(pair.b, state_key)["counters"].get("rejected.bearing") == 5 and
+                              query_json(pair.b, state_key)["counters"].get("bearing.accepted") == 1, 20)
+            reasons = [r["reason"] for r in list(svc.core.rejections)]
+            for key in odd:
+                assert any(r.startswith(f"bearing on {key!r}: not a vehicle's bearing key") for r in reasons), key
+            assert "vehicle 2 published on vehicle 1's key" in reasons
+            assert not any("unknown vehicle" in r for r in reasons)
+            assert [e.payload["seq"] for e in svc.journal.events(("bearing",))] == [10]
+            link.close()
+    finally:
         pair.b.close()
         pair.a.close()
 

@@ -185,7 +185,7 @@ def test_a_flood_of_refusals_is_coalesced_on_diagnostics_and_counted_exactly(rig
     assert core.request("config", b'{"candidates": -1}')["ok"] is False
     assert len(out.diagnostics) == sent + 3 and out.diagnostics[-1].suppressed == {}
     assert out.diagnostics[-1].last_rejections[-1].key == "config"
-    core.handle_bearing_payload(1, Bearing(vehicle=77, time=1.0, azimuth=0.0, frame="world", sigma=0.1).to_bytes(),
+    core.handle_bearing_payload(77, Bearing(vehicle=77, time=1.0, azimuth=0.0, frame="world", sigma=0.1).to_bytes(),
                                 rig.now)
     assert len(out.diagnostics) == sent + 3   # bearing's interval has not passed: held
     rig.now += DIAGNOSTICS_INTERVAL
