@@ -221,7 +221,7 @@ class ServiceApi:
                 "bearings": snap.bearings},
             "plans": {v: p.to_dict() for v, p in self.last_plan.items()},
             "counters": dict(self.counters),
-            "journal": {"path": str(self.journal.path), "events": self.journal.appended},
+            "journal": {"path": str(self.journal.path), "events": self.restored_events + self.journal.appended},
             "timings": dict(self.timings),
         }
 

@@ -150,6 +150,7 @@ class Recovery:
         events = list(self.journal.events())
         asked = self.config.with_mission(self.mission_model)
         self.overridden: dict[str, tuple[str, str]] = {}
+        self.restored_events = len(events)   # service/state's journal events: these + those appended since
         if not events:
             self._build_from(asked)
             self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "start",
@@ -221,8 +222,15 @@ class Recovery:
         for vs in self.vehicles.values():
             if self.config.max_steps and vs.steps >= self.config.max_steps:
                 vs.phase = Phase.DONE
+        restored = dict(self.last_plan)
         if plan_from and not planned:
             self._replan(plan_from, completed)
+        # what a get on estimate and plan answers, as before the restart (a replanned plan is published by _replan)
+        if self.snapshot is not None:
+            self.publish_estimate()
+        for v, plan in restored.items():
+            if self.last_plan.get(v) is plan:
+                self.out.publish("plan", plan.to_bytes())
         self.overridden = overridden_settings(asked, self.config)
         for key, (was, now) in self.overridden.items():
             log.info("restore: the journal's %s %s overrides %s", key, now, was)

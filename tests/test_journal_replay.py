@@ -179,3 +179,37 @@ def test_serve_on_a_journal_warns_for_each_flag_it_overrides_and_starts_with_the
     assert "recorded criterion lookahead-d" in criterion and "config set" in criterion
     assert "recorded lag 10" in lag and "new --journal" in lag
     assert "stopped cleanly" in out
+
+
+def test_a_restarted_service_answers_estimate_and_plan_as_before_and_counts_the_journals_events(tmp_path):
+    """A real service on a journal of 12 steps (real Zenoh, its own session and a client's):
+    a get on ``estimate`` answers the restored estimate at once (before any new input) and
+    one on ``plan`` the vehicle's last plan; ``service/state`` counts every event in the file."""
+    import json
+
+    from conftest import open_zenoh_pair, query_json
+    from robustloc.bridges import keys
+    from robustloc.service.daemon import Service
+
+    path, _scenario, live = _recorded_journal(tmp_path)
+    with sqlite3.connect(path) as db:
+        before = db.execute("SELECT COUNT(*) FROM events").fetchone()[0]
+        last_plan = json.loads(db.execute("SELECT payload FROM events WHERE kind='plan' ORDER BY seq DESC "
+                                          "LIMIT 1").fetchone()[0])
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(path), autostart=False, max_steps=0, candidates=36,
+                           refine=False)
+    try:
+        with Service(config, session=pair.a) as svc:
+            state = query_json(pair.b, keys.service_queryable("robustloc", "state"))
+            replies = [r.ok.payload.to_bytes() for r in pair.b.get(keys.estimate("robustloc"), timeout=10) if r.ok]
+            assert len(replies) == 1, "no reply on estimate after the restart"
+            est = json.loads(replies[0])
+            assert est["step"] == state["estimate"]["step"] == 12 and est["source"] == live
+            plans = [json.loads(r.ok.payload.to_bytes()) for r in pair.b.get(keys.plan("robustloc"), timeout=10)
+                     if r.ok]
+            assert [p["vehicle"] for p in plans] == [1] and plans[0]["target"] == last_plan["target"]
+            assert state["journal"]["events"] == svc.journal.count() == before + 1   # + the restart's config
+    finally:
+        pair.b.close()
+        pair.a.close()
