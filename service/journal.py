@@ -32,6 +32,7 @@ import math
 import os
 import pickle
 import select
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -117,7 +118,33 @@ class Durable:
         return self._value
 
 
-class Journal:
+class JournalReads:
+    """The reads of a journal (mixed into :class:`Journal` and :class:`JournalReader`;
+    each runs its SQL through its own ``_query``)."""
+
+    def events(self, kinds: tuple[str, ...] | None = None) -> Iterator[JournalEvent]:
+        """Every durable event in sequence order (optionally only ``kinds``)."""
+        for seq, kind, vehicle, payload, wall in self._query("SELECT seq, kind, vehicle, payload, wall FROM events "
+                                                             "ORDER BY seq"):
+            if kinds is None or kind in kinds:
+                yield JournalEvent(seq, kind, vehicle, json.loads(payload), wall)
+
+    def first(self, kind: str) -> JournalEvent | None:
+        """The earliest durable event of ``kind`` (None if there is none)."""
+        rows = self._query("SELECT seq, kind, vehicle, payload, wall FROM events WHERE kind=? ORDER BY seq LIMIT 1",
+                           (kind,))
+        if not rows:
+            return None
+        seq, kind, vehicle, payload, wall = rows[0]
+        return JournalEvent(seq, kind, vehicle, json.loads(payload), wall)
+
+    def count(self, kind: str | None = None) -> int:
+        if kind is None:
+            return int(self._query("SELECT COUNT(*) FROM events")[0][0])
+        return int(self._query("SELECT COUNT(*) FROM events WHERE kind=?", (kind,))[0][0])
+
+
+class Journal(JournalReads):
     """Append-only event log on a real SQLite file (context manager).
 
     Every database operation runs, in call order, in the journal's writer process, so
@@ -316,27 +343,6 @@ class Journal:
         """Run one SQL statement in the writer process, after everything sent before."""
         return self._request(("query", sql, args), Durable(self, "query")).result()
 
-    def events(self, kinds: tuple[str, ...] | None = None) -> Iterator[JournalEvent]:
-        """Every durable event in sequence order (optionally only ``kinds``)."""
-        for seq, kind, vehicle, payload, wall in self._query("SELECT seq, kind, vehicle, payload, wall FROM events "
-                                                             "ORDER BY seq"):
-            if kinds is None or kind in kinds:
-                yield JournalEvent(seq, kind, vehicle, json.loads(payload), wall)
-
-    def first(self, kind: str) -> JournalEvent | None:
-        """The earliest durable event of ``kind`` (None if there is none)."""
-        rows = self._query("SELECT seq, kind, vehicle, payload, wall FROM events WHERE kind=? ORDER BY seq LIMIT 1",
-                           (kind,))
-        if not rows:
-            return None
-        seq, kind, vehicle, payload, wall = rows[0]
-        return JournalEvent(seq, kind, vehicle, json.loads(payload), wall)
-
-    def count(self, kind: str | None = None) -> int:
-        if kind is None:
-            return int(self._query("SELECT COUNT(*) FROM events")[0][0])
-        return int(self._query("SELECT COUNT(*) FROM events WHERE kind=?", (kind,))[0][0])
-
     def close(self) -> None:
         """Write what is deferred, checkpoint and close; the writer process exits
         (idempotent). A failed write of the deferred rows is not raised: they are plans,
@@ -459,9 +465,45 @@ def _lock_single_writer(path: Path) -> int:
     return fd
 
 
-def open_existing(path: str | Path) -> Journal:
-    """Open a journal that must already exist (for ``robustloc replay``)."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"journal not found: {p}")
-    return Journal(p)
+class JournalReader(JournalReads):
+    """A journal opened read-only (``robustloc replay``, ``export``): one SQLite connection
+    with ``mode=ro``, no writer process, nothing ever written to the file; the same reads
+    as :class:`Journal`. An empty or non-journal file is a ConfigError, the file untouched."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ConfigError(f"journal not found: {self.path}")
+        try:
+            self._db = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True)
+        except sqlite3.Error as exc:
+            raise ConfigError(f"cannot open journal {self.path}: {exc}") from exc
+        try:
+            tables = {r[0] for r in self._db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        except sqlite3.Error as exc:   # not SQLite at all ("file is not a database")
+            self._db.close()
+            raise ConfigError(f"{self.path} is not a robustloc journal: {exc}") from exc
+        if "events" not in tables:
+            self._db.close()
+            raise ConfigError(f"{self.path} is not a robustloc journal: "
+                              f"{'an empty file' if self.path.stat().st_size == 0 else 'it has no events table'}")
+
+    def _query(self, sql: str, args: tuple = ()) -> list[tuple]:
+        try:
+            return self._db.execute(sql, args).fetchall()
+        except sqlite3.Error as exc:
+            raise ConfigError(f"cannot read journal {self.path}: {exc}") from exc
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self) -> "JournalReader":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_existing(path: str | Path) -> JournalReader:
+    """Open a journal that must already exist, read-only (for ``robustloc replay``, ``export``)."""
+    return JournalReader(path)

@@ -424,3 +424,53 @@ def test_a_views_candidates_are_built_after_the_target_is_sent(tmp_path, monkeyp
     for i in shown:   # the target of that plan went out just before it
         sends = [j for j, o in enumerate(order[:i]) if o == "send SET_POSITION_TARGET_LOCAL_NED"]
         assert sends and order.index("plan", sends[-1]) > i, order
+
+
+@pytest.mark.parametrize("command", [["replay"], ["export", "--format", "csv", "--out", "{tmp}/out.csv"]])
+@pytest.mark.parametrize("contents, says", [(b"", "an empty file"), (b"hello\n" * 200, "file is not a database"),
+                                            (None, "no events table")])
+def test_replay_and_export_of_a_file_that_is_no_journal_are_one_line_and_leave_it_untouched(
+        tmp_path, capsys, command, contents, says):
+    import sqlite3
+
+    from robustloc.cli import main
+
+    path = tmp_path / "e.db"
+    if contents is None:   # SQLite, but not a journal
+        with sqlite3.connect(path) as db:
+            db.execute("CREATE TABLE other (a)")
+    else:
+        path.write_bytes(contents)
+    before = path.read_bytes()
+    argv = [command[0], str(path)] + [a.replace("{tmp}", str(tmp_path)) for a in command[1:]]
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0] and "not a robustloc journal" in err[0], err
+    assert path.read_bytes() == before and not (tmp_path / "out.csv").exists()
+
+
+def test_replay_and_export_read_a_journal_without_writing_to_it(tmp_path, capsys, monkeypatch):
+    """A real journal (its writer process closed): replay and export read every event and
+    the file's bytes stay the same; no writer process is started for them."""
+    from robustloc import cli
+    from robustloc.service import journal as journal_module
+
+    rig = OneRover(tmp_path / "j.db")
+    try:
+        for _ in range(4):
+            rig.step()
+    finally:
+        rig.journal.close()
+    path = tmp_path / "j.db"
+    db = sqlite3.connect(path)
+    n = db.execute("SELECT COUNT(*) FROM events").fetchone()[0]
+    db.close()
+    before = path.read_bytes()
+    started = []
+    real = journal_module.Journal.__init__
+    monkeypatch.setattr(journal_module.Journal, "__init__",
+                        lambda self, *a, **k: started.append(a) or real(self, *a, **k))
+    assert cli.main(["replay", str(path)]) == 0
+    assert cli.main(["export", str(path), "--format", "csv", "--out", str(tmp_path / "j.csv")]) == 0
+    assert f"from {n} journal events" in capsys.readouterr().out
+    assert started == [] and path.read_bytes() == before
