@@ -63,7 +63,8 @@ from robustloc.graphs.factors import (
     odometry_factor,
     robust_weight,
 )
-from robustloc.graphs.graph_recovery import GraphEstimatorRecovery
+from robustloc.graphs.batch import range_profile, source_chi2
+from robustloc.graphs.graph_recovery import ENTRY_CHI2, GraphEstimatorRecovery
 from robustloc.graphs.keys import SOURCE_KEY, describe_key, pose_key  # noqa: F401 (public here too)
 from robustloc.graphs.models import wrap_angle
 from robustloc.graphs.records import (  # noqa: F401  (the estimators' public records, importable from here)
@@ -151,11 +152,17 @@ class PseudoLinearEstimator(EstimatorBase):
 
     name = "implicit"
 
+    def __init__(self, config: EstimatorConfig | None = None, store=None) -> None:
+        super().__init__(config, store)
+        self._range_test: tuple[int, str] | None = None   # (bearings, reason) of the last range test
+
     def update(self) -> EstimateSnapshot:
         t0 = time.perf_counter()
         self.step += 1
         self._update_marks.append(len(self.bearings))
         x, cov, reason = self._observability()   # never cached: this *is* the estimate
+        if reason == "":
+            reason = self._range_resolved(x)
         if x is not None and cov is None:
             u, m = self.bearing_arrays()
             sig = float(np.sqrt(np.mean(self.bearings.array[:, 4] ** 2)))
@@ -163,6 +170,30 @@ class PseudoLinearEstimator(EstimatorBase):
         poses = {v: tuple(float(c) for c in tr.poses[-1]) for v, tr in self.tracks.items()}
         return EstimateSnapshot(self.step, x, cov, poses, reason == "", reason, len(self.bearings),
                                 1e3 * (time.perf_counter() - t0))
+
+    def _range_resolved(self, x: np.ndarray) -> str:
+        """"" when the data bound the estimate's range: the bearings' chi^2 (positions at
+        dead reckoning, the configured loss) at the estimate rises by ENTRY_CHI2 at (1 + 2 r)
+        and 1 / (1 + 2 r) times its range from the latest position (the range profile, r =
+        ``entry_rel_range_std``), as the graph's entry test asks of its maximum likelihood;
+        else why. U U^T is evaluated at the estimate, which is biased short at long range,
+        where it is small: a std/range test on it alone let an estimate 0.65 m from the robot
+        pass for a source 1.4 km away. Re-run when the bearings have grown by
+        ``resolve_growth`` (amortised O(1) a bearing); once passed, it stays passed."""
+        n = len(self.bearings)
+        c = self.config
+        last = self._range_test
+        if last is not None and (last[1] == "" or n - last[0] < max(1.0, c.resolve_growth * last[0])):
+            return last[1]
+        u, m = self.bearing_arrays()
+        sig = self.bearings.array[:, 4]
+        f = (1.0 + 2.0 * c.entry_rel_range_std, 1.0 / (1.0 + 2.0 * c.entry_rel_range_std))
+        prof = range_profile(u, m, sig, u[-1], x, f, c.robust_loss, c.robust_k)
+        rise = float(np.min(prof) - source_chi2(x, u, m, sig, c.robust_loss, c.robust_k))
+        why = "" if rise >= ENTRY_CHI2 else (f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} "
+                                             f"at x{f[0]:.2f} / x{f[1]:.2f} of the range")
+        self._range_test = (n, why)
+        return why
 
     def joint_covariance(self, vehicle: int) -> np.ndarray | None:
         """(4, 4) covariance of (u_K, s): dead-reckoning random walk and U U^T, uncorrelated."""

@@ -544,3 +544,21 @@ def test_stored_factor_indices_name_their_factors_while_slots_are_reused():
         for idx in est._chunks.values():
             assert SOURCE_KEY in set(graph.at(idx).keys()), k
     assert checked > 500 and est.archived_bearings > 200
+
+
+def test_the_implicit_estimate_is_observable_only_once_the_data_bound_its_range(monkeypatch):
+    """The pseudo-linear estimate is biased short at long range, and its U U^T is evaluated
+    there: for a source 1.4 km away its std/range test alone passes with the estimate a
+    metre from the robot (negative control: the range test switched off). With the range
+    profile test it never claims observability there; at the paper's range it does."""
+    from test_estimator_consistency import drive
+
+    def observable_steps(source):
+        est = E.PseudoLinearEstimator()
+        return [s.step for s in drive(est, 120, seed=2, source=np.asarray(source, dtype=float)) if s.observable]
+
+    assert observable_steps([1000.0, 1000.0]) == []
+    near = observable_steps([0.0, 1.0])
+    assert near and near[-1] == 121 and near == list(range(near[0], 122))   # and it stays so
+    monkeypatch.setattr(E.PseudoLinearEstimator, "_range_resolved", lambda self, x: "")
+    assert observable_steps([1000.0, 1000.0])
