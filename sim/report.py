@@ -240,8 +240,16 @@ def _versus_reference(summary: dict, name: str) -> dict | None:
     return summary.get("paired_identification_d", {}).get(name, {}).get(last)
 
 
-def _result(holds: bool, significant_other_way: bool = False) -> str:
-    return "holds" if holds else ("does not hold" if significant_other_way else "not significant")
+def _judged(supported: bool, refuted: bool, why: str | None = None) -> dict:
+    """A testable claim's verdict: "holds" only when its test supports it at the stated level,
+    "does not hold" only when the data refute it (significant the other way, or the CI excludes
+    the claimed region), else "not significant" (``why``: what the interval still allows).
+    ``holds``: True / False / None (not decided)."""
+    if supported:
+        return {"holds": True, "testable": True, "result": "holds"}
+    if refuted:
+        return {"holds": False, "testable": True, "result": "does not hold"} | ({"why": why} if why else {})
+    return {"holds": None, "testable": True, "result": "not significant"} | ({"why": why} if why else {})
 
 
 #: the band of final distance / initial range that counts as circling, and the end of "closes in"
@@ -300,84 +308,119 @@ def reference_comparisons(summary: dict) -> int:
     return len(summary.get("paired_identification_d", {}))
 
 
+#: each claim's test, as summary.json's ``test`` and summary.md print it
+CLAIM_TESTS = {
+    "circle": ("95 % bootstrap CI of the mean final distance / initial range: holds when inside 0.8–1.2, "
+               "does not hold when wholly outside"),
+    "spiral": "95 % bootstrap CI of the mean final distance / initial range: holds when below 0.8, does not hold "
+              "when at or above 0.8",
+    "error": ("paired median per-run error ratio: holds when its 95 % bootstrap CI is below 1 and the "
+              f"Holm-adjusted Wilcoxon signed-rank p < {ALPHA:g}, does not hold when above 1 with that p"),
+    "30": (f"paired median per-run error ratio of the best rule: holds when the Holm-adjusted Wilcoxon p < {ALPHA:g} "
+           "with the 95 % bootstrap CI at or below 0.70 and no divergent run, does not hold when the CI is wholly "
+           "above 0.70 or every uncertainty-aware rule has a divergent run"),
+}
+
+
+def _band_why(lo, hi, band_text: str) -> str:
+    return f"the 95 % CI [{_f(lo, 3)}, {_f(hi, 3)}] reaches both inside and outside {band_text}"
+
+
 def claims(summary: dict) -> dict:
     """The paper's qualitative claims (§3.3, Fig. 1), checked on the summary numbers.
 
-    Each claim has ``result`` "holds", "not significant", "does not hold" or "not testable"
-    (with ``why``), and ``holds`` (None when not testable). A claim is judged only when the
-    run could refute it:
+    Each claim has ``result`` "holds", "does not hold", "not significant" or "not testable"
+    (with ``why``), ``holds`` (True / False, None when undecided or not testable) and ``test``
+    (its test, :data:`CLAIM_TESTS`). "holds" only when the test supports the claim at 5 %;
+    "does not hold" only when the data refute it; otherwise "not significant". A claim is
+    judged only when the run could refute it:
 
-    - circle: identification-d's final distance within 0.8..1.2 x the initial range;
-    - spiral: uncertainty-d / posterior-d / paper-uncertainty-d end closer than 0.8 x the
-      initial range (the upper end of the 95 % CI of the mean final distance); both shape
-      claims need at least :func:`~robustloc.sim.stats.min_runs_for_significance` runs (6 at
-      5 %) and a path of at least :data:`MIN_SHAPE_PATH` x the initial range;
+    - circle: identification-d's mean final distance / initial range, by its 95 % bootstrap CI:
+      inside 0.8..1.2 holds, wholly outside does not hold;
+    - spiral: uncertainty-d / posterior-d / paper-uncertainty-d's CI wholly below 0.8 holds,
+      wholly at or above it does not hold; both shape claims need at least
+      :func:`~robustloc.sim.stats.min_runs_for_significance` runs (6 at 5 %) and a path of at
+      least :data:`MIN_SHAPE_PATH` x the initial range;
     - error: uncertainty-d / paper-uncertainty-d localise better than identification-d at the
-      last step: the paired verdict is "lower" (CI of the median per-run ratio below 1 and
-      Holm-adjusted Wilcoxon p < ALPHA); "does not hold" when it is significantly "higher";
+      last step: the paired verdict "lower" (CI of the median per-run ratio below 1 and
+      Holm-adjusted Wilcoxon p < ALPHA) holds, "higher" does not hold;
     - 30 % lower: the best uncertainty-aware rule (fewest divergent runs, then the smallest
-      median ratio) has the upper end of its ratio CI at or below 0.70, a "lower" verdict
-      and no divergent run. Choosing the best and then testing it is covered by Holm's
-      adjustment over every strategy. Both need the runs at which the Holm-adjusted exact
-      signed-rank test over those strategies can reach p < ALPHA, and identification-d run.
+      median ratio) holds with a "lower" verdict, the upper end of its ratio CI at or below
+      0.70 and no divergent run; does not hold when the lower end is above 0.70 (the CI
+      excludes the claimed region) or it has a divergent run (observed). Choosing the best and
+      then testing it is covered by Holm's adjustment over every strategy. Both need the runs
+      at which the Holm-adjusted exact signed-rank test over those strategies can reach
+      p < ALPHA, and identification-d run.
     """
     per = summary["strategies"]
     initial = summary["initial_range"]
     shape_why = _shape_untestable(summary)
+
+    def ratio_ci(name):
+        ci = per[name].get("final_distance_ci") or [None, None]
+        return [None if v is None else _num(v / initial) for v in ci]
+
     out: dict = {}
     if REFERENCE in per:
-        r = per[REFERENCE]["final_distance_ratio"]
+        lo, hi = ratio_ci(REFERENCE)
+        numbers = {"final_distance_ratio": per[REFERENCE]["final_distance_ratio"], "ci_low": lo, "ci_high": hi,
+                   "test": CLAIM_TESTS["circle"]}
         if shape_why is not None:
-            out["identification_d_circles"] = _untestable(shape_why, final_distance_ratio=r)
+            out["identification_d_circles"] = _untestable(shape_why, **numbers)
         else:
-            ok = r is not None and CIRCLE_BAND[0] <= r <= CIRCLE_BAND[1]
-            out["identification_d_circles"] = {"final_distance_ratio": r, "holds": ok, "testable": True,
-                                               "result": _result(ok, True)}
+            a, b = CIRCLE_BAND
+            known = lo is not None and hi is not None
+            out["identification_d_circles"] = numbers | _judged(
+                known and a <= lo and hi <= b, known and (hi < a or lo > b),
+                _band_why(lo, hi, f"{a}–{b}") if known else "no final distance")
     for name in SPIRAL_RULES:
         if name in per:
-            e = per[name]
-            hi = e["final_distance_ci"][1]
-            hi = None if hi is None else hi / initial
-            numbers = {"final_distance_ratio": e["final_distance_ratio"],
-                       "ci_high": _num(hi) if hi is not None else None}
+            lo, hi = ratio_ci(name)
+            numbers = {"final_distance_ratio": per[name]["final_distance_ratio"], "ci_low": lo, "ci_high": hi,
+                       "test": CLAIM_TESTS["spiral"]}
             key = f"{name.replace('-', '_')}_spirals_in"
             if shape_why is not None:
                 out[key] = _untestable(shape_why, **numbers)
                 continue
-            ok = hi is not None and hi < SPIRAL_BELOW
-            lo = e["final_distance_ci"][0]
-            out[key] = numbers | {"holds": ok, "testable": True,
-                                  "result": _result(ok, lo is not None and lo / initial >= SPIRAL_BELOW)}
+            known = lo is not None and hi is not None
+            out[key] = numbers | _judged(known and hi < SPIRAL_BELOW, known and lo >= SPIRAL_BELOW,
+                                         _band_why(lo, hi, f"below {SPIRAL_BELOW}") if known else "no final distance")
     error_why = (f"{REFERENCE} was not among the strategies" if REFERENCE not in per else
                  too_few_runs(summary["runs"], reference_comparisons(summary), summary["alpha"]))
     for name in ERROR_CLAIM_RULES:
         key = f"{name.replace('-', '_')}_beats_identification_d"
         p = _versus_reference(summary, name)
+        numbers = {"test": CLAIM_TESTS["error"]} | ({} if p is None else {
+            "median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
+            "wilcoxon_p_holm": p["wilcoxon_p_holm"], "win_rate": p["win_rate"]})
         if name in per and error_why is not None:
-            out[key] = _untestable(error_why, **({} if p is None else {
-                "median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
-                "wilcoxon_p_holm": p["wilcoxon_p_holm"], "win_rate": p["win_rate"]}))
+            out[key] = _untestable(error_why, **numbers)
         elif p is not None:
-            ok = p["verdict"] == "lower"
-            out[key] = {
-                "median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
-                "wilcoxon_p_holm": p["wilcoxon_p_holm"], "win_rate": p["win_rate"],
-                "holds": ok, "testable": True, "result": _result(ok, p["verdict"] == "higher")}
+            out[key] = numbers | _judged(p["verdict"] == "lower", p["verdict"] == "higher",
+                                         f"neither below nor above 1 at p (Holm) < {summary['alpha']:g}")
     aware = [(s, _versus_reference(summary, s)) for s in per if per[s]["family"] in AWARE_FAMILIES]
     if aware and REFERENCE not in per:
-        out["best_30_percent_lower"] = _untestable(error_why, best=None)
+        out["best_30_percent_lower"] = _untestable(error_why, best=None, test=CLAIM_TESTS["30"])
     aware = [(s, p) for s, p in aware if p is not None and p["median_ratio"] is not None]
     if aware:
         best, p = min(aware, key=lambda sp: (per[sp[0]]["divergent_runs"], sp[1]["median_ratio"]))
-        hi = p["median_ratio_ci"][1]
+        lo, hi = p["median_ratio_ci"]
+        divergent = per[best]["divergent_runs"]
         numbers = {"best": best, "median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
-                   "wilcoxon_p_holm": p["wilcoxon_p_holm"], "divergent_runs": per[best]["divergent_runs"]}
+                   "wilcoxon_p_holm": p["wilcoxon_p_holm"], "divergent_runs": divergent, "test": CLAIM_TESTS["30"]}
         if error_why is not None:
             out["best_30_percent_lower"] = _untestable(error_why, **numbers)
         else:
-            ok = p["verdict"] == "lower" and hi is not None and hi <= 0.70 and per[best]["divergent_runs"] == 0
-            out["best_30_percent_lower"] = numbers | {"holds": ok, "testable": True,
-                                                      "result": _result(ok, p["median_ratio"] > 0.70)}
+            known = lo is not None and hi is not None
+            refuted_by = ("every uncertainty-aware rule has a divergent run" if divergent else
+                          "the CI is wholly above 0.70" if known and lo > 0.70 else None)
+            if not known or hi > 0.70:
+                why = f"the CI [{_f(lo, 3)}, {_f(hi, 3)}] reaches both sides of 0.70"
+            else:
+                why = f"the CI is at or below 0.70 but p (Holm) {_p(p['wilcoxon_p_holm'])} is not below {summary['alpha']:g}"
+            out["best_30_percent_lower"] = numbers | _judged(
+                p["verdict"] == "lower" and known and hi <= 0.70 and divergent == 0, refuted_by is not None,
+                refuted_by or why)
     return out
 
 
@@ -501,26 +544,32 @@ def markdown(summary: dict, command: str) -> str:
             lines.append(f"| {s} | " + " | ".join(cells) + " |")
     lines += oracle_markdown(summary)
     lines += ["", "## The paper's claims, checked", "",
-              (f"A claim is judged only where this run can refute it: the paired claims need the runs at which "
+              (f"A claim holds only when its test (named with it) supports it at {summary['alpha']:g}; "
+               "it does not hold only when the data refute it (significant the other way, or the CI wholly "
+               "outside the claimed region); otherwise it is not significant, with what the interval still allows. "
+               f"A claim is judged only where this run can refute it: the paired claims need the runs at which "
                f"the Holm-adjusted exact signed-rank test can reach p < {summary['alpha']:g}, the shape claims at "
                f"least {min_runs_for_significance(summary['alpha'])} runs and a path of "
                f"{MIN_SHAPE_PATH:.2f} x the initial range; otherwise **not testable**, with the reason."), ""]
     c = summary["claims"]
 
     def word(x):
-        return f"**{x['result']}**" + (f" ({x['why']})" if x.get("why") else "")
+        return (f"**{x['result']}**" + (f" ({x['why']})" if x.get("why") else "")
+                + (f". Test: {x['test']}" if x.get("test") else ""))
+
+    def dist(x):
+        return f"{_f(x['final_distance_ratio'], 2)} x initial [CI {_f(x.get('ci_low'), 2)}, {_f(x.get('ci_high'), 2)}]"
 
     if "identification_d_circles" in c:
         x = c["identification_d_circles"]
-        lines.append(f"- identification-d circles the source (final distance {_f(x['final_distance_ratio'], 2)} x the "
-                     f"initial range; circle = within 0.8–1.2): {word(x)}.")
+        lines.append(f"- identification-d circles the source (final distance {dist(x)}; circle = within 0.8–1.2): "
+                     f"{word(x)}.")
     for name in SPIRAL_RULES:
         key = f"{name.replace('-', '_')}_spirals_in"
         if key in c:
             x = c[key]
-            lines.append(f"- {name} closes in / spirals toward the source (final distance "
-                         f"{_f(x['final_distance_ratio'], 2)} x initial, CI upper end {_f(x['ci_high'], 2)}; "
-                         f"spiral = upper end below 0.8): {word(x)}.")
+            lines.append(f"- {name} closes in / spirals toward the source (final distance {dist(x)}; "
+                         f"spiral = below 0.8): {word(x)}.")
     for name in ERROR_CLAIM_RULES:
         key = f"{name.replace('-', '_')}_beats_identification_d"
         if key in c and "median_ratio" not in c[key]:
@@ -536,7 +585,7 @@ def markdown(summary: dict, command: str) -> str:
     elif "best_30_percent_lower" in c:
         x = c["best_30_percent_lower"]
         lines.append(f"- The best uncertainty-aware rule localises at least 30 % better than identification-d at "
-                     f"step {last} with no divergent run (upper end of the ratio CI at or below 0.70): best is "
+                     f"step {last} with no divergent run: best is "
                      f"{x['best']}, paired median ratio {_ci(x['median_ratio'], x['median_ratio_ci'], 3)}, "
                      f"p (Holm) {_p(x['wilcoxon_p_holm'])}, {x['divergent_runs']} divergent run(s): {word(x)}.")
     lines += ["", ("The confidence intervals are over this seed's runs. Another `--seed` draws other noise; "

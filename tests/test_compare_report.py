@@ -21,17 +21,19 @@ from robustloc.scenario_files import NUMERIC_KEYS, TRUTH_KEYS, load_mission
 from robustloc.sim.scenarios import load_scenario
 
 
-def _summary(runs=60, path_length=1.2, circle_ratio=0.95, spiral_ci=(0.4, 0.6), strategies=2, ratio=0.5, seed=0):
+def _summary(runs=60, path_length=1.2, circle_ci=(0.9, 1.0), spiral_ci=(0.4, 0.6), strategies=2, ratio=0.5, seed=0):
     """A summary as report.summarise writes it, on synthetic errors: identification-d lognormal,
-    uncertainty-d (and strategies - 2 more) = that x ``ratio`` in every run."""
+    uncertainty-d (and strategies - 2 more) = that x ``ratio`` in every run; identification-d's
+    final distance CI ``circle_ci``, the others' ``spiral_ci`` (x the initial range, 1 m)."""
     rng = np.random.default_rng(seed)
     base = rng.lognormal(math.log(0.018), 0.5, (runs, 3))
     data = {"identification-d": {"error": base}, "uncertainty-d": {"error": base * ratio}}
     for i in range(strategies - 2):
         data[f"straight-{i}"] = {"error": base * rng.lognormal(0.0, 0.3, (runs, 3))}
     block = paired_block(data, tuple(data), "identification-d", (1, 2, 3), np.random.default_rng(1))
-    per = {s: {"family": s.partition("-")[0], "final_distance_ratio": circle_ratio,
+    per = {s: {"family": s.partition("-")[0], "final_distance_ratio": sum(spiral_ci) / 2,
                "final_distance_ci": list(spiral_ci), "divergent_runs": 0} for s in data}
+    per["identification-d"].update(final_distance_ratio=sum(circle_ci) / 2, final_distance_ci=list(circle_ci))
     for s, b in block.items():
         per[s]["paired"] = b
     return {"checkpoints": ["1", "2", "3"], "initial_range": 1.0, "baseline": "identification-d", "strategies": per,
@@ -41,7 +43,7 @@ def _summary(runs=60, path_length=1.2, circle_ratio=0.95, spiral_ci=(0.4, 0.6), 
 def test_shape_claims_need_six_runs_and_a_path_that_could_leave_the_circle():
     ok = claims(_summary(runs=6))
     assert ok["identification_d_circles"]["result"] == "holds"
-    assert claims(_summary(runs=6, circle_ratio=1.5))["identification_d_circles"]["result"] == "does not hold"
+    assert claims(_summary(runs=6, circle_ci=(1.4, 1.6)))["identification_d_circles"]["result"] == "does not hold"
     for c in (claims(_summary(runs=5)), claims(_summary(path_length=0.6))):
         x = c["identification_d_circles"]
         assert x["result"] == "not testable" and x["holds"] is None and x["why"]
@@ -49,6 +51,74 @@ def test_shape_claims_need_six_runs_and_a_path_that_could_leave_the_circle():
     assert "shorter than 0.66" in claims(_summary(path_length=0.6))["identification_d_circles"]["why"]
     # the criterion: a tangent straight line of MIN_SHAPE_PATH ends exactly at the band's edge
     assert math.hypot(1.0, MIN_SHAPE_PATH) == pytest.approx(1.2)
+
+
+@pytest.mark.parametrize("ci, result", [((0.9, 1.0), "holds"), ((1.3, 1.5), "does not hold"),
+                                        ((0.5, 0.7), "does not hold"), ((1.1, 1.3), "not significant")])
+def test_circle_claim_is_judged_by_the_ci_of_its_mean_distance(ci, result):
+    x = claims(_summary(runs=6, circle_ci=ci))["identification_d_circles"]
+    assert x["result"] == result and x["holds"] == {"holds": True, "does not hold": False}.get(result)
+    assert "bootstrap CI" in x["test"]
+    assert (x.get("why") is None) == (result == "holds")
+
+
+@pytest.mark.parametrize("ci, result", [((0.4, 0.6), "holds"), ((0.85, 1.0), "does not hold"),
+                                        ((0.7, 0.9), "not significant")])
+def test_spiral_claim_is_judged_by_the_ci_of_its_mean_distance(ci, result):
+    x = claims(_summary(runs=6, spiral_ci=ci))["uncertainty_d_spirals_in"]
+    assert x["result"] == result and "below 0.8" in x["test"]
+
+
+def _thirty_percent(ratio_of_run, runs=30, seed=0, divergent=0):
+    """The "30 % lower" and error claims on one checkpoint of synthetic errors: identification-d
+    lognormal, adaptive-d = that x ratio_of_run(rng, runs)."""
+    rng = np.random.default_rng(seed)
+    base = rng.lognormal(math.log(0.018), 0.5, (runs, 1))
+    data = {"identification-d": {"error": base}, "uncertainty-d": {"error": base * ratio_of_run(rng, (runs, 1))}}
+    block = paired_block(data, tuple(data), "identification-d", (1,), np.random.default_rng(seed + 1))
+    per = {s: {"family": s.partition("-")[0], "final_distance_ratio": 0.9, "final_distance_ci": [0.85, 0.95],
+               "divergent_runs": divergent} for s in data}
+    per["uncertainty-d"]["paired"] = block["uncertainty-d"]
+    return claims({"checkpoints": ["1"], "initial_range": 1.0, "baseline": "identification-d", "strategies": per,
+                   "runs": runs, "steps": 120, "step": 0.01, "path_length": 1.2, "alpha": 0.05})
+
+
+def _lognormal(median, sigma):
+    return lambda rng, shape: rng.lognormal(math.log(median), sigma, shape)
+
+
+def test_thirty_percent_claim_holds_fails_or_is_undecided_by_its_ci():
+    assert _thirty_percent(_lognormal(0.5, 0.1))["best_30_percent_lower"]["result"] == "holds"
+    # clearly lower than identification-d, but clearly not 30 % lower: refuted by the CI above 0.70
+    x = _thirty_percent(_lognormal(0.85, 0.05))["best_30_percent_lower"]
+    assert x["result"] == "does not hold" and x["median_ratio_ci"][0] > 0.70 and "above 0.70" in x["why"]
+    # the reviewer's case: median about 0.8 with a CI from below 0.70 to about 1: the data cannot refute it
+    x = _thirty_percent(_lognormal(0.8, 0.5), seed=1)["best_30_percent_lower"]
+    assert x["median_ratio_ci"][0] < 0.70 < x["median_ratio"] and x["result"] == "not significant"
+    assert x["holds"] is None and "both sides of 0.70" in x["why"] and "Wilcoxon" in x["test"]
+    # a divergent run is observed: no divergent run is refuted whatever the ratio
+    assert _thirty_percent(_lognormal(0.5, 0.1), divergent=1)["best_30_percent_lower"]["result"] == "does not hold"
+
+
+def _binomial_tail(k: int, n: int, p: float) -> float:
+    """P(X >= k), X ~ Binomial(n, p)."""
+    return sum(math.comb(n, i) * p ** i * (1 - p) ** (n - i) for i in range(k, n + 1))
+
+
+def test_claims_decide_no_more_often_than_their_level_at_the_boundary():
+    """Negative control over 100 seeds of 30 synthetic runs: with no effect (ratio about 1) the
+    error claim holds, and with the true median ratio at 0.70 the 30 % claim holds or does not
+    hold, each in at most about 2.5 % of the seeds (a one-sided side of a 95 % test). More than
+    15 of 100 has probability below 1e-4 at 5 %; judging the point estimate (half the seeds
+    above 0.70) fails it."""
+    seeds = 100
+    assert _binomial_tail(16, seeds, 0.05) < 1e-4
+    null = [_thirty_percent(_lognormal(1.0, 0.3), seed=s)["uncertainty_d_beats_identification_d"]["result"]
+            for s in range(seeds)]
+    edge = [_thirty_percent(_lognormal(0.70, 0.3), seed=s)["best_30_percent_lower"]["result"] for s in range(seeds)]
+    assert null.count("holds") <= 15 and null.count("does not hold") <= 15
+    assert edge.count("holds") <= 15 and edge.count("does not hold") <= 15
+    assert edge.count("not significant") >= 70
 
 
 def test_error_claims_need_the_runs_at_which_holm_can_reach_five_percent():
