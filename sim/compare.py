@@ -71,10 +71,11 @@ class CompareConfig:
     baseline: str | None = None
 
     def __post_init__(self) -> None:
+        why = {"steps": " in a comparison (--steps, else the scenario's steps: it reports at steps/3, 2 steps/3 and steps)"}
         for name, lo in (("runs", 1), ("steps", 3), ("jobs", 1), ("candidates", 3)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                raise ConfigError(f"{name} must be an integer >= {lo}, got {v!r}")
+                raise ConfigError(f"{name} must be an integer >= {lo}{why.get(name, '')}, got {v!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
         if self.estimator not in ESTIMATORS:
@@ -194,6 +195,23 @@ def csv_text(results: list[RunResult], table: str = "rows") -> str:
 # The comparison
 # ----------------------------------------------------------------------------------------------
 
+def named_strategies(text: str | None) -> tuple[str, ...]:
+    """Canonical strategy names of ``text`` ("a,b"; None or "all": every strategy of
+    :data:`~robustloc.sim.strategies.STRATEGIES`); an empty or blank ``text`` is a
+    ConfigError (an empty list names nothing, it does not mean all)."""
+    if text is not None and not str(text).strip():
+        raise ConfigError("--strategies is empty: name at least one strategy (or 'all', or leave --strategies out)")
+    return parse_strategies(text)
+
+
+def _baseline_name(text: str) -> str:
+    """The one canonical strategy name ``text`` names (ConfigError for none, several or 'all')."""
+    blank_or_all = str(text).strip().lower() in ("", "all")
+    if blank_or_all or len(parse_strategies(text)) != 1:
+        raise ConfigError(f"--baseline names one strategy, got {text!r}")
+    return parse_strategies(text)[0]
+
+
 def compare(scenario: str | Scenario = "paper-2016", *, runs: int = 200, steps: int | None = None,
             strategies: str | tuple[str, ...] | None = None, estimator: str = "graph", seed: int = 0,
             jobs: int = 1, out: str | Path = "out/compare", guard: bool = True, candidates: int = 360,
@@ -207,10 +225,10 @@ def compare(scenario: str | Scenario = "paper-2016", *, runs: int = 200, steps: 
     no pairing). Bad arguments raise ConfigError before any run.
     """
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    names = strategies if isinstance(strategies, tuple) else parse_strategies(strategies)
+    names = strategies if isinstance(strategies, tuple) else named_strategies(strategies)
     config = CompareConfig(scenario=scn, strategies=names, runs=runs, steps=scn.steps if steps is None else steps,
                            estimator=estimator, seed=seed, jobs=jobs, guard=guard, candidates=candidates,
-                           baseline=None if baseline is None else parse_strategies(baseline)[0])
+                           baseline=None if baseline is None else _baseline_name(baseline))
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -320,7 +338,7 @@ def _run(args) -> int:
             print(f"wrote {Path(args.out) / 'grid.md'} ({len(result['table'])} scenarios x "
                   f"{len(result['strategies'])} strategies)")
         return 0
-    strategies = parse_strategies(args.strategies)   # unknown name -> ConfigError before any work
+    strategies = named_strategies(args.strategies)   # unknown name or none -> ConfigError before any work
     kwargs = {"runs": args.runs, "steps": args.steps, "strategies": strategies, "estimator": args.estimator,
               "jobs": args.jobs, "guard": not args.no_guard, "candidates": args.candidates, "baseline": args.baseline,
               "progress": not args.quiet and sys.stderr.isatty(), "figures": not args.no_figures,

@@ -274,3 +274,32 @@ def test_every_numeric_scenario_key_is_checked_in_the_unit_written(tmp_path, key
 def test_a_scenario_built_in_code_names_the_key_too():
     with pytest.raises(ConfigError, match=r"scenario 'paper-2016': bearing_bound_deg must be in \(0, 180\] deg, got 0"):
         load_scenario("paper-2016").with_(bearing_bound_deg=0)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--strategies", ""], "--strategies is empty"), (["--strategies", "  "], "--strategies is empty"),
+    (["--strategies", " , "], "no strategy selected"), (["--baseline", ""], "--baseline names one strategy"),
+    (["--baseline", "all"], "--baseline names one strategy"),
+    (["--baseline", "identification-d,straight"], "--baseline names one strategy")])
+def test_an_empty_strategy_list_or_baseline_is_refused_before_any_run(tmp_path, capsys, flags, message):
+    out = tmp_path / "never"
+    assert cli_main(["compare", "--runs", "1", "--steps", "3", *flags, "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+    assert not out.exists()
+    with pytest.raises(ConfigError, match="--strategies is empty"):
+        compare("paper-2016", runs=1, steps=3, strategies="", out=out)
+    assert not out.exists()
+
+
+def test_a_scenario_of_one_step_runs_elsewhere_but_a_comparison_says_why_it_needs_three(tmp_path, capsys):
+    path = tmp_path / "s1.toml"
+    path.write_text('name = "s1"\nsteps = 1\n')
+    assert load_scenario(path).steps == 1          # a positive integer, as configuration.md says
+    out = tmp_path / "never"
+    assert cli_main(["compare", "--scenario", str(path), "--runs", "1", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "steps must be an integer >= 3 in a comparison" in err and "scenario's steps" in err and "got 1" in err
+    assert "\n" not in err and not out.exists()
+    with pytest.raises(ConfigError, match="scenario 's0': steps must be a positive integer, got 0"):
+        load_scenario("paper-2016").with_(name="s0", steps=0)
