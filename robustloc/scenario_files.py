@@ -21,26 +21,42 @@ from robustloc.graphs.mission import MISSIONS, MissionModel
 TRUTH_KEYS = ("source", "start", "start_heading_deg", "steps", "vehicles")
 
 
+#: m: a scenario's step, as the service's ``step`` setting allows it (1 mm .. 10 km)
+STEP_RANGE_M = (1e-3, 1e4)
+#: m: the largest |x|, |y| of a source or start, the service's bound on a vehicle's
+#: LOCAL_POSITION_NED and the SITL's on a target (the Earth's radius is 6.4e6 m)
+MAX_COORDINATE_M = 1e7
+#: the largest student-t bearing_dof: beyond it the t is the gaussian to 1e-6 in std
+MAX_BEARING_DOF = 1e6
+#: the largest run length (steps), the service's largest max_steps (2^31 - 1)
+MAX_STEPS = 2**31 - 1
+
 #: every numeric scenario key with its range, in the unit the file uses: (low, low allowed,
 #: high, high allowed, unit). A relative step error above 1 could reverse a
-#: step; bounds and headings past a full turn say nothing more.
+#: step; bounds and headings past a full turn say nothing more; a model discrepancy larger
+#: than the coordinates' range says nothing either.
 NUMERIC_KEYS: dict[str, tuple[float, bool, float, bool, str]] = {
-    "step": (0.0, False, math.inf, False, "m"),
+    "step": (STEP_RANGE_M[0], True, STEP_RANGE_M[1], True, "m"),
     "step_rel_bound": (0.0, True, 1.0, True, ""),
     "heading_bound_deg": (0.0, True, 180.0, True, "deg"),
     "bearing_bound_deg": (0.0, False, 180.0, True, "deg"),
-    "bearing_dof": (2.0, False, math.inf, False, ""),
+    "bearing_dof": (2.0, False, MAX_BEARING_DOF, True, ""),
     "outlier_rate": (0.0, True, 1.0, False, ""),
-    "model_sigma": (0.0, True, math.inf, False, "m"),
+    "model_sigma": (0.0, True, MAX_COORDINATE_M, True, "m"),
     "start_heading_deg": (-360.0, True, 360.0, True, "deg"),
 }
+
+
+def number_text(v: float) -> str:
+    """A bound as the error messages write it: 0.001, 10000, 1e7."""
+    return f"{v:g}".replace("e+0", "e").replace("e+", "e")
 
 
 def _range_text(lo: float, lo_ok: bool, hi: float, hi_ok: bool, unit: str) -> str:
     unit = f" {unit}" if unit else ""
     if math.isinf(hi):
-        return f"a finite number {'>=' if lo_ok else '>'} {lo:g}{unit}"
-    return f"in {'[' if lo_ok else '('}{lo:g}, {hi:g}{']' if hi_ok else ')'}{unit}"
+        return f"a finite number {'>=' if lo_ok else '>'} {number_text(lo)}{unit}"
+    return f"in {'[' if lo_ok else '('}{number_text(lo)}, {number_text(hi)}{']' if hi_ok else ')'}{unit}"
 
 
 def check_numeric_keys(values, where: str) -> None:

@@ -26,10 +26,12 @@ TOML keys (all optional, defaults = paper-2016)::
       {start = [1.0, 1.0], start_heading_deg = 180.0},   # start_heading_deg optional, 0
     ]
 
-The numeric keys' ranges are ``robustloc.scenario_files.NUMERIC_KEYS`` (step > 0 m,
-step_rel_bound in [0, 1], heading_bound_deg in [0, 180], bearing_bound_deg in (0, 180],
-bearing_dof > 2, outlier_rate in [0, 1), model_sigma >= 0 m, start_heading_deg in
-[-360, 360]); a value outside is a ConfigError naming the key and the unit written.
+The numeric keys' ranges are ``robustloc.scenario_files.NUMERIC_KEYS`` (step in [0.001,
+10000] m as the service's step setting, step_rel_bound in [0, 1], heading_bound_deg in
+[0, 180], bearing_bound_deg in (0, 180], bearing_dof in (2, 1e6], outlier_rate in [0, 1),
+model_sigma in [0, 1e7] m, start_heading_deg in [-360, 360]); source and starts are within
++-1e7 m (the service's bound on a vehicle's position), steps in 1..2^31 - 1 (its largest
+max_steps); a value outside is a ConfigError naming the key and the unit written.
 
 Vehicle 1 starts at ``start`` / ``start_heading_deg``; each entry of ``vehicles`` adds the
 next vehicle (2, 3, ...) with its own start (m, finite, off the source) and heading, so a
@@ -54,15 +56,21 @@ import numpy as np
 
 from robustloc.errors import ConfigError
 from robustloc.graphs.mission import MISSIONS, MissionModel
-from robustloc.scenario_files import NUMERIC_KEYS, TRUTH_KEYS, check_numeric_keys, read_scenario_file, scenario_path
+from robustloc.scenario_files import (MAX_COORDINATE_M, MAX_STEPS, NUMERIC_KEYS, TRUTH_KEYS, check_numeric_keys,
+                                      number_text, read_scenario_file, scenario_path)
 
 #: most vehicles a scenario may have (vehicle 1 and MAX_VEHICLES - 1 entries of ``vehicles``)
 MAX_VEHICLES = 16
 
 
 def _finite_pair(v) -> bool:
+    """Two finite numbers, each within +-MAX_COORDINATE_M (a position, m)."""
     return (isinstance(v, (tuple, list)) and len(v) == 2
-            and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v))
+            and all(_finite_number(c) and abs(c) <= MAX_COORDINATE_M for c in v))
+
+
+#: what a position must be, for the error messages
+_PAIR_TEXT = f"two finite numbers within ±{number_text(MAX_COORDINATE_M)} m"
 
 
 def _finite_number(v) -> bool:
@@ -95,12 +103,12 @@ class Scenario(MissionModel):
         for name in ("source", "start"):
             v = getattr(self, name)
             if not _finite_pair(v):
-                raise ConfigError(f"scenario {self.name!r}: {name} must be two finite numbers, got {v!r}")
+                raise ConfigError(f"scenario {self.name!r}: {name} must be {_PAIR_TEXT}, got {v!r}")
             object.__setattr__(self, name, (float(v[0]), float(v[1])))
         if not _finite_number(self.start_heading_deg):
             raise ConfigError(f"scenario {self.name!r}: start_heading_deg must be a finite number")
-        if not isinstance(self.steps, int) or isinstance(self.steps, bool) or self.steps < 1:
-            raise ConfigError(f"scenario {self.name!r}: steps must be a positive integer, got {self.steps!r}")
+        if not isinstance(self.steps, int) or isinstance(self.steps, bool) or not 1 <= self.steps <= MAX_STEPS:
+            raise ConfigError(f"scenario {self.name!r}: steps must be an integer in 1..{MAX_STEPS}, got {self.steps!r}")
         if math.dist(self.source, self.start) == 0.0:
             raise ConfigError(f"scenario {self.name!r}: start must differ from source")
         object.__setattr__(self, "vehicles", self._checked_vehicles())
@@ -125,7 +133,7 @@ class Scenario(MissionModel):
                 raise ConfigError(f"{where}: vehicle {n} must be a table {{start = [x, y], start_heading_deg = h}}, "
                                   f"got {v!r}")
             if not _finite_pair(v.start):
-                raise ConfigError(f"{where}: vehicle {n}: start must be two finite numbers, got {v.start!r}")
+                raise ConfigError(f"{where}: vehicle {n}: start must be {_PAIR_TEXT}, got {v.start!r}")
             check_numeric_keys({"start_heading_deg": v.start_heading_deg}, f"{where}: vehicle {n}")
             start = (float(v.start[0]), float(v.start[1]))
             if math.dist(self.source, start) == 0.0:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import subprocess
 import sys
 import warnings
@@ -301,5 +302,53 @@ def test_a_scenario_of_one_step_runs_elsewhere_but_a_comparison_says_why_it_need
     err = capsys.readouterr().err.strip()
     assert "steps must be an integer >= 3 in a comparison" in err and "scenario's steps" in err and "got 1" in err
     assert "\n" not in err and not out.exists()
-    with pytest.raises(ConfigError, match="scenario 's0': steps must be a positive integer, got 0"):
+    with pytest.raises(ConfigError, match="scenario .s0.: steps must be an integer in 1..2147483647, got 0"):
         load_scenario("paper-2016").with_(name="s0", steps=0)
+
+
+EXTREMES = [("step = 1e300", "step must be in [0.001, 10000] m, got 1e+300"),
+            ("step = 1e-4", "step must be in [0.001, 10000] m, got 0.0001"),
+            ("bearing_dof = 1e300", "bearing_dof must be in (2, 1e6], got 1e+300"),
+            ("model_sigma = 1e300", "model_sigma must be in [0, 1e7] m, got 1e+300"),
+            ("source = [1e308, 1e308]", "source must be two finite numbers within ±1e7 m"),
+            ("start = [0.0, -2e7]", "start must be two finite numbers within ±1e7 m"),
+            ("steps = 3000000000", "steps must be an integer in 1..2147483647, got 3000000000"),
+            ("vehicles = [{start = [1e8, 0.0]}]", "vehicle 2: start must be two finite numbers within ±1e7 m")]
+
+
+@pytest.mark.parametrize("line, message", EXTREMES)
+def test_extreme_scenario_values_are_refused_in_one_line_before_any_run(tmp_path, capsys, line, message):
+    path = tmp_path / "x.toml"
+    path.write_text(f'name = "x"\n{line}\n')
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_scenario(path)
+    out = tmp_path / "never"
+    assert cli_main(["compare", "--scenario", str(path), "--runs", "1", "--steps", "3", "--quiet",
+                     "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and "Warning" not in err
+    assert not out.exists()
+
+
+def test_the_scenario_step_range_is_the_services():
+    from robustloc.scenario_files import STEP_RANGE_M
+    from robustloc.service.config import ServiceConfig
+
+    lo, hi = STEP_RANGE_M
+    for ok in (lo, hi):
+        assert ServiceConfig(step=ok).step == ok
+        assert load_scenario("paper-2016").with_(step=ok).step == ok
+    for bad in (lo / 2, hi * 2):
+        with pytest.raises(ConfigError, match="step must be"):
+            ServiceConfig(step=bad)
+        with pytest.raises(ConfigError, match="step must be"):
+            load_scenario("paper-2016").with_(step=bad)
+
+
+def test_a_comparison_at_the_edges_of_the_ranges_runs_without_numpy_warnings(tmp_path):
+    path = tmp_path / "far.toml"
+    path.write_text('name = "far"\nsource = [1e7, -1e7]\nstep = 1e4\nbearing_dof = 1e6\nbearing_noise = "student-t"\n')
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = compare(str(path), runs=1, steps=3, strategies="identification-d", out=tmp_path / "o", figures=False)
+    assert math.isfinite(res.summary["strategies"]["identification-d"]["final_distance"])
