@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robustloc.errors import RobustlocError
+from robustloc.graphs.batch import marginal_at
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
 from robustloc.graphs.models import azimuth_gradient, wrap_angle
 from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
@@ -93,6 +94,9 @@ class RunResult:
                                # drives on blind (no estimate) so every run has ``steps`` rows
     planner_errors: int = 0    # plans that raised; the fallback heading was used instead
     paths: tuple = ()          # one row per (step, vehicle), in PATH_COLUMNS order
+    #: m, sqrt(tr) of the source marginal of the run's whole graph at the true source and
+    #: poses after the last step (:func:`graph_bound`): the CRLB with uncertain positions
+    graph_bound: float = math.nan
 
 
 def run_seed(seed: int, run: int) -> np.random.SeedSequence:
@@ -169,6 +173,20 @@ def _nees(err: np.ndarray, cov) -> float:
     return float((c[1, 1] * x * x - 2.0 * c[0, 1] * x * y + c[0, 0] * y * y) / det)
 
 
+def graph_bound(est, source, poses: dict) -> float:
+    """sqrt(tr) (m) of the source marginal of ``est``'s full Gaussian graph (start priors,
+    odometry, every bearing) linearised at the true ``source`` and ``poses`` (vehicle ->
+    (N, 3) true x, y, heading): the Cramer-Rao bound with uncertain positions, the one
+    matching the graph's model (DESIGN §4, graphs.batch.marginal_at); nan when the source is
+    unconstrained there."""
+    try:
+        cov = marginal_at(est, source, {v: np.asarray(p, dtype=float) for v, p in poses.items()})
+    except RobustlocError:
+        return math.nan
+    tr = float(np.trace(cov))
+    return math.sqrt(tr) if math.isfinite(tr) and tr > 0 else math.nan
+
+
 def _decide(est, snap, vehicle: int, rule, spec: RunSpec, k: int, pending, rng, reference_range: float) -> tuple[Decision, int]:
     """The service's decision for ``vehicle`` at round ``k`` (graphs.policy), and 1 when the
     planner raised (the fallback heading, perpendicular to its latest bearing, is used)."""
@@ -205,6 +223,7 @@ def simulate_run(spec: RunSpec) -> RunResult:
     for v in ids:
         est.add_vehicle(v, (u_true[v - 1][0], u_true[v - 1][1], th_true[v - 1]))
     crlb = CrlbAccumulator(src, scn.bearing_std)
+    true_poses = {v: [(*u_true[v - 1], th_true[v - 1])] for v in ids}     # for graph_bound at the end
 
     def bearing(i: int) -> float:
         return gonio[i].measure(i + 1, 0.0, u_true[i], th_true[i], noise).azimuth
@@ -245,6 +264,7 @@ def simulate_run(spec: RunSpec) -> RunResult:
             measured.append(bearing(i))
             believed[i] = pending[i]
             crlb.add(u_true[i])
+            true_poses[i + 1].append((*u_true[i], th_true[i]))
         if not crash:
             try:
                 for i in range(n):
@@ -270,5 +290,6 @@ def simulate_run(spec: RunSpec) -> RunResult:
                      ex, ey, err, int(bool(snap is not None and snap.observable)), *vehicle_cols[0],
                      crlb.sqrt_trace(), nees, info_bound(crlb.info)))
         paths.extend((spec.strategy, spec.run, k, i + 1, *vehicle_cols[i]) for i in range(n))
+    bound = math.nan if crash else graph_bound(est, src, true_poses)
     return RunResult(spec, tuple(rows), time.perf_counter() - t0, failures, time.process_time() - c0, crash,
-                     planner_errors, tuple(paths))
+                     planner_errors, tuple(paths), bound)

@@ -7,7 +7,10 @@ headings in rad):
   95th-percentile error at three checkpoints (steps/3, 2 steps/3, steps: 40, 80, 120 by
   default) with bootstrap 95 % confidence intervals, ``divergent_runs`` (final error > 0.5 x
   the initial range, i.e. 0.5 m in paper-2016, or no estimate), mean final distance to the
-  source (a fleet's: each run's mean over its vehicles; its initial range is their mean), ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step, NEES of the estimator
+  source (a fleet's: each run's mean over its vehicles; its initial range is their mean), ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step with the
+  known-position CRLB (runs.csv's ``crlb``), ``graph_bound_ratio`` the same with the CRLB of
+  uncertain positions (:func:`robustloc.sim.compare_run.graph_bound`, the run's graph at the
+  truth: the matching bound where odometry matters), NEES of the estimator
   against its own covariance and its chi-square test over runs (``nees_test``:
   :func:`robustloc.sim.stats.nees_test`), runtime per run, steps to reach 5 % and 2 % of the initial
   range; ``paired``: per checkpoint, the statistics of the per-run error against the
@@ -111,7 +114,9 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     failures = {s: 0 for s in config.strategies}
     crashes = {s: [] for s in config.strategies}
     planner_errors = {s: 0 for s in config.strategies}
+    graph_bounds = {s: np.full(config.runs, np.nan) for s in config.strategies}
     for res in results:
+        graph_bounds[res.spec.strategy][res.spec.run] = res.graph_bound
         seconds[res.spec.strategy].append(res.seconds)
         cpu[res.spec.strategy].append(res.cpu_seconds)
         failures[res.spec.strategy] += res.failures
@@ -151,6 +156,11 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         entry["rmse"] = _num(rmse)
         entry["crlb"] = _num(math.sqrt(float(np.mean(crlb[ok] ** 2)))) if ok.any() else None
         entry["crlb_ratio"] = _num(rmse / math.sqrt(float(np.mean(crlb[ok] ** 2)))) if ok.any() else None
+        gb = graph_bounds[s]
+        ok = fin & np.isfinite(gb)
+        rmse_gb = math.sqrt(float(np.mean(last[ok] ** 2))) if ok.any() else math.nan
+        entry["graph_bound"] = _num(math.sqrt(float(np.mean(gb[ok] ** 2)))) if ok.any() else None
+        entry["graph_bound_ratio"] = _num(rmse_gb / math.sqrt(float(np.mean(gb[ok] ** 2)))) if ok.any() else None
         nees = d["nees"][:, -1]
         nf = nees[np.isfinite(nees)]
         entry["nees"] = _num(np.mean(nf)) if nf.size else None
@@ -490,12 +500,14 @@ def markdown(summary: dict, command: str) -> str:
              (f"Errors in m (initial range {summary['initial_range']:.3g} m). Divergent = final error > "
               f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: bootstrap 95 % CI over runs."), "",
              "| strategy | " + " | ".join(f"median err @{c}" for c in cps) + f" | mean err @{last} | p95 err @{last} "
-             "| divergent | final dist / initial | RMSE/√trCRLB | NEES (2 ideal) | NEES test | s/run |",
-             "|---|" + "---|" * (len(cps) + 8)]
+             "| divergent | final dist / initial | RMSE/√trCRLB known positions | RMSE/√trCRLB graph at truth "
+             "| NEES (2 ideal) | NEES test | s/run |",
+             "|---|" + "---|" * (len(cps) + 9)]
     for s, e in per.items():
         med = [_ci(e["median_error"][c], e["median_error_ci"][c]) for c in cps]
         lines.append(f"| {s} | " + " | ".join(med) + f" | {_f(e['mean_error'][last])} | {_f(e['p95_error'][last])} | "
                      f"{e['divergent_runs']} | {_f(e['final_distance_ratio'], 3)} | {_f(e['crlb_ratio'], 2)} | "
+                     f"{_f(e.get('graph_bound_ratio'), 2)} | "
                      f"{_f(e['nees'], 2)} | {_nees_cell(e.get('nees_test'))} | {_f(e['runtime_per_run_s'], 3)} |")
     crashed = [(s, e) for s, e in per.items() if e["estimator_exceptions"]]
     if crashed:
@@ -597,9 +609,13 @@ def markdown(summary: dict, command: str) -> str:
                "right; two-sided p, overconfident / underconfident when p < 0.05 (band of the mean NEES "
                "in summary.json); each strategy's test at 5 % on its own, not adjusted across strategies, "
                "so about one in twenty consistent estimators is flagged by chance. "
-               "The CRLB is the Gaussian-equivalent bound J = Σ g gᵀ/σ_m² at the true source over the true "
-               "positions (σ_m = bound/√3); the bearing noise is bounded-uniform, so ratios near or below 1 are "
-               "possible."), ""]
+               "Two Cramér–Rao bounds, both Gaussian-equivalent (σ_m = bound/√3; the bearing noise may be "
+               "bounded-uniform, so ratios near or below 1 are possible): *known positions*, J = Σ g gᵀ/σ_m² at the "
+               "true source over the true positions (runs.csv's crlb), which ignores the odometry; *graph at truth*, "
+               "the source marginal of the run's whole factor graph (start priors, odometry, every bearing) "
+               "linearised at the true source and poses after the last step: the bound with uncertain positions, "
+               "the one matching the estimator's model. Where odometry dominates, only the second is the "
+               "estimator's bound."), ""]
     return "\n".join(lines)
 
 

@@ -15,7 +15,7 @@ from robustloc.sim.compare import compare
 from robustloc.sim.compare_run import COLUMNS, RunSpec, crlb_of_path, crlb_sqrt_trace, simulate_run
 from robustloc.sim.report import checkpoints
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.stats import bootstrap_ci
+from robustloc.sim.stats import bootstrap_ci, chi2_even_quantile
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
 
@@ -123,6 +123,37 @@ def test_csv_crlb_matches_the_true_path():
     path = [scn.start] + [(r[col("robot_x")], r[col("robot_y")]) for r in res.rows]
     for k, r in enumerate(res.rows, start=1):
         assert r[col("crlb")] == pytest.approx(crlb_of_path(scn.source, path[:k + 1], scn.bearing_std), rel=1e-9)
+
+
+def test_the_graph_bound_is_the_estimators_where_odometry_dominates():
+    """With bearings of +-0.01 deg the odometry limits the estimate: the run's graph at the
+    truth (uncertain positions) bounds it, the known-position CRLB is ~10 x too small. Over 8
+    runs the sum of (error / bound)^2 is inside the two-sided 99.9 % band of chi^2(8) (the
+    most dispersed case of a 2-D error over the trace of its covariance; an isotropic one is
+    chi^2(16) / 2, inside the same band) for the graph bound, far above it for the other."""
+    scn = load_scenario("paper-2016").with_(name="precise", bearing_bound_deg=0.01, bearing_noise="gaussian")
+    col = COLUMNS.index
+    runs = [simulate_run(RunSpec(scn, "identification-d", "graph", i, 0, 30)) for i in range(8)]
+    err = np.array([r.rows[-1][col("error")] for r in runs])
+    graph = np.array([r.graph_bound for r in runs])
+    known = np.array([r.rows[-1][col("crlb")] for r in runs])
+    assert np.all(graph >= known * (1 - 1e-9)) and np.median(graph / known) > 5
+    lo, hi = chi2_even_quantile(0.0005, 8), chi2_even_quantile(0.9995, 8)
+    assert lo <= float(np.sum((err / graph) ** 2)) <= hi
+    assert float(np.sum((err / known) ** 2)) > hi
+    # paper-2016's odometry is negligible against +-10 deg bearings: the two bounds agree
+    r = simulate_run(RunSpec(load_scenario("paper-2016"), "identification-d", "graph", 0, 0, 12))
+    assert 1.0 - 1e-9 <= r.graph_bound / r.rows[-1][col("crlb")] < 1.05
+
+
+def test_the_summary_reports_both_bounds(tmp_path):
+    scn = load_scenario("paper-2016").with_(name="precise", bearing_bound_deg=0.01)
+    res = compare(scn, runs=2, steps=8, strategies="identification-d", out=tmp_path, figures=False)
+    e = res.summary["strategies"]["identification-d"]
+    assert e["graph_bound"] > 1.5 * e["crlb"] and e["crlb_ratio"] > 1.5 * e["graph_bound_ratio"]
+    md = (tmp_path / "summary.md").read_text()
+    assert "RMSE/√trCRLB known positions" in md and "RMSE/√trCRLB graph at truth" in md
+    assert "crlb" in (tmp_path / "runs.csv").read_text().splitlines()[0]
 
 
 def test_true_path_follows_commands_without_motion_noise():
