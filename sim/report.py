@@ -250,16 +250,16 @@ def _versus_reference(summary: dict, name: str) -> dict | None:
     return summary.get("paired_identification_d", {}).get(name, {}).get(last)
 
 
-def _judged(supported: bool, refuted: bool, why: str | None = None) -> dict:
+def _judged(supported: bool, refuted: bool, why: str, refuted_why: str | None = None) -> dict:
     """A testable claim's verdict: "holds" only when its test supports it at the stated level,
     "does not hold" only when the data refute it (significant the other way, or the CI excludes
-    the claimed region), else "not significant" (``why``: what the interval still allows).
-    ``holds``: True / False / None (not decided)."""
+    the claimed region; ``refuted_why``: by what, when not plain from the figures), else "not
+    significant" (``why``: what the interval still allows). ``holds``: True / False / None."""
     if supported:
         return {"holds": True, "testable": True, "result": "holds"}
     if refuted:
-        return {"holds": False, "testable": True, "result": "does not hold"} | ({"why": why} if why else {})
-    return {"holds": None, "testable": True, "result": "not significant"} | ({"why": why} if why else {})
+        return {"holds": False, "testable": True, "result": "does not hold"} | ({"why": refuted_why} if refuted_why else {})
+    return {"holds": None, "testable": True, "result": "not significant", "why": why}
 
 
 #: the band of final distance / initial range that counts as circling, and the end of "closes in"
@@ -333,7 +333,7 @@ CLAIM_TESTS = {
 
 
 def _band_why(lo, hi, band_text: str) -> str:
-    return f"the 95 % CI [{_f(lo, 3)}, {_f(hi, 3)}] reaches both inside and outside {band_text}"
+    return f"the 95 % CI [{_f(lo, 3)}, {_f(hi, 3)}] reaches both {band_text}"
 
 
 def claims(summary: dict) -> dict:
@@ -382,7 +382,7 @@ def claims(summary: dict) -> dict:
             known = lo is not None and hi is not None
             out["identification_d_circles"] = numbers | _judged(
                 known and a <= lo and hi <= b, known and (hi < a or lo > b),
-                _band_why(lo, hi, f"{a}–{b}") if known else "no final distance")
+                _band_why(lo, hi, f"inside and outside {a}–{b}") if known else "no final distance")
     for name in SPIRAL_RULES:
         if name in per:
             lo, hi = ratio_ci(name)
@@ -394,7 +394,7 @@ def claims(summary: dict) -> dict:
                 continue
             known = lo is not None and hi is not None
             out[key] = numbers | _judged(known and hi < SPIRAL_BELOW, known and lo >= SPIRAL_BELOW,
-                                         _band_why(lo, hi, f"below {SPIRAL_BELOW}") if known else "no final distance")
+                                         _band_why(lo, hi, f"sides of {SPIRAL_BELOW}") if known else "no final distance")
     error_why = (f"{REFERENCE} was not among the strategies" if REFERENCE not in per else
                  too_few_runs(summary["runs"], reference_comparisons(summary), summary["alpha"]))
     for name in ERROR_CLAIM_RULES:
@@ -430,7 +430,7 @@ def claims(summary: dict) -> dict:
                 why = f"the CI is at or below 0.70 but p (Holm) {_p(p['wilcoxon_p_holm'])} is not below {summary['alpha']:g}"
             out["best_30_percent_lower"] = numbers | _judged(
                 p["verdict"] == "lower" and known and hi <= 0.70 and divergent == 0, refuted_by is not None,
-                refuted_by or why)
+                why, refuted_by)
     return out
 
 

@@ -60,7 +60,8 @@ def test_circle_claim_is_judged_by_the_ci_of_its_mean_distance(ci, result):
     x = claims(_summary(runs=6, circle_ci=ci))["identification_d_circles"]
     assert x["result"] == result and x["holds"] == {"holds": True, "does not hold": False}.get(result)
     assert "bootstrap CI" in x["test"]
-    assert (x.get("why") is None) == (result == "holds")
+    assert (x.get("why") is None) == (result != "not significant")
+    assert result != "not significant" or "reaches both inside and outside 0.8–1.2" in x["why"]
 
 
 @pytest.mark.parametrize("ci, result", [((0.4, 0.6), "holds"), ((0.85, 1.0), "does not hold"),
