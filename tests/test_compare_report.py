@@ -332,8 +332,12 @@ def test_extreme_scenario_values_are_refused_in_one_line_before_any_run(tmp_path
 
 
 def test_the_scenario_step_range_is_the_services():
-    from robustloc.scenario_files import STEP_RANGE_M
+    from robustloc.scenario_files import MAX_COORDINATE_M, STEP_RANGE_M
     from robustloc.service.config import ServiceConfig
+    from robustloc.service.vehicles import MAX_COORDINATE
+    from robustloc.sim.ardupilot import MAX_TARGET_M
+
+    assert MAX_COORDINATE_M == MAX_COORDINATE == MAX_TARGET_M      # a source or start the service would take
 
     lo, hi = STEP_RANGE_M
     for ok in (lo, hi):
