@@ -27,6 +27,11 @@ BEARING_FRAMES = ("world", "body")
 BEARING_CLOCKS = ("boot", "unix")
 MAX_AZIMUTH = 100.0   # rad: |azimuth| accepted before wrapping
 MIN_SIGMA = 1e-9      # rad: floor of a claimed precision (the SITL's noise-free floor, sim.sensors)
+#: rad: the widest bearing the estimator's Gaussian model can use. Wider, a Gaussian on the
+#: circle is nearly uniform yet still "prefers" some directions: bearings uniform within
+#: +-150 deg (std 1.51 rad) let noise place an "observable" source among the robot's own
+#: positions (1 run of 12; +-180 deg: 4 of 12), none of 48 did at +-100 deg (0.98 rad)
+MAX_SIGMA = math.pi / 3
 
 
 class MessageError(WireError):
@@ -197,8 +202,8 @@ class Bearing(_Message):
         if self.frame not in BEARING_FRAMES:
             raise _fail(kind, "frame", f"must be one of {BEARING_FRAMES}, got {self.frame!r}")
         sigma = _float(self.sigma, kind, "sigma")
-        if not MIN_SIGMA <= sigma <= math.pi:
-            raise _fail(kind, "sigma", f"must be in [{MIN_SIGMA:g}, pi] rad, got {sigma:g}")
+        if not MIN_SIGMA <= sigma <= MAX_SIGMA:
+            raise _fail(kind, "sigma", f"must be in [{MIN_SIGMA:g}, pi/3] rad, got {sigma:g}")
         object.__setattr__(self, "sigma", sigma)
         object.__setattr__(self, "sensor", _str(self.sensor, kind, "sensor"))
         object.__setattr__(self, "seq", _int(self.seq, kind, "seq"))

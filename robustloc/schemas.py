@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import types
 import typing
 from collections.abc import Mapping
@@ -35,7 +34,7 @@ FIELD_RULES: dict[str, dict[str, dict[str, Any]]] = {
         "vehicle": {"minimum": 0, "maximum": 255},
         "azimuth": {"minimum": -m.MAX_AZIMUTH, "maximum": m.MAX_AZIMUTH},
         "frame": {"enum": list(m.BEARING_FRAMES)},
-        "sigma": {"minimum": m.MIN_SIGMA, "maximum": math.pi},
+        "sigma": {"minimum": m.MIN_SIGMA, "maximum": m.MAX_SIGMA},
         "seq": {"minimum": 0, "maximum": 2**63 - 1},
         "clock": {"enum": list(m.BEARING_CLOCKS)},
     },

@@ -31,7 +31,7 @@ from typing import Any
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.mission import MissionModel
 from robustloc.graphs.planner import REFINE_SCORED
-from robustloc.graphs.records import EstimatorConfig
+from robustloc.graphs.records import BEARING_STD_MAX, EstimatorConfig
 from robustloc.graphs.policy import canonical_rule_name, parse_rule
 from robustloc.scenario_files import load_mission
 
@@ -249,8 +249,8 @@ def _validate(c: ServiceConfig) -> None:
     for name in ("max_steps", "max_resends", "max_moves_without_bearing"):
         if not 0 <= getattr(c, name) <= MAX_COUNT:
             raise ConfigError(f"{name} must be in 0..{MAX_COUNT}, got {getattr(c, name)}")
-    if not math.isfinite(c.sigma_floor) or not (c.sigma_floor == -1.0 or 0.0 <= c.sigma_floor < math.pi):
-        raise ConfigError(f"sigma_floor must be -1 (the scenario's bearing std) or in [0, pi) rad, got {c.sigma_floor}")
+    if not math.isfinite(c.sigma_floor) or not (c.sigma_floor == -1.0 or 0.0 <= c.sigma_floor <= BEARING_STD_MAX):
+        raise ConfigError(f"sigma_floor must be -1 (the scenario's bearing std) or in [0, pi/3] rad, got {c.sigma_floor}")
     nonneg = ("step", "covariance_budget", "arrival_tolerance", "reorder_window", "backlog_grace")
     positive = ("arrival_timeout", "bearing_timeout", "heartbeat_timeout", "command_retry")
     for name in nonneg + positive:

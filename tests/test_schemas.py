@@ -7,10 +7,13 @@ import json
 from pathlib import Path
 
 import jsonschema
+import pytest
 from conftest import wait_until
 from test_service import Mission
 
 from robustloc.bridges import keys
+from robustloc.bridges.messages import Bearing
+from robustloc.errors import RobustlocError
 from robustloc.cli import main
 from robustloc.schemas import all_schemas, render
 from robustloc.service.daemon import Service
@@ -41,8 +44,11 @@ def test_schemas_refuse_what_the_decoders_refuse():
     good = {"type": "bearing", "schema": 1, "vehicle": 1, "time": 1.0, "azimuth": 0.5, "frame": "world",
             "sigma": 0.1}
     assert v["bearing"].is_valid(good)
-    for bad in ({"frame": "north"}, {"sigma": 0.0}, {"vehicle": 256}, {"time": "now"}, {"type": "plan"}):
+    for bad in ({"frame": "north"}, {"sigma": 0.0}, {"sigma": 1.5}, {"vehicle": 256}, {"time": "now"},
+                {"type": "plan"}):
         assert not v["bearing"].is_valid({**good, **bad}), bad
+        with pytest.raises(RobustlocError):   # the decoder refuses it too
+            Bearing.from_bytes(json.dumps({**good, **bad}).encode())
     no_time = dict(good)
     del no_time["time"]
     assert not v["bearing"].is_valid(no_time)
