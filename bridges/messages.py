@@ -31,7 +31,7 @@ MIN_SIGMA = 1e-9      # rad: floor of a claimed precision (the SITL's noise-free
 #: circle is nearly uniform yet still "prefers" some directions: bearings uniform within
 #: +-150 deg (std 1.51 rad) let noise place an "observable" source among the robot's own
 #: positions (1 run of 12; +-180 deg: 4 of 12), none of 48 did at +-100 deg (0.98 rad)
-MAX_SIGMA = math.pi / 3
+MAX_SIGMA = math.pi / 4
 
 
 class MessageError(WireError):
@@ -203,7 +203,7 @@ class Bearing(_Message):
             raise _fail(kind, "frame", f"must be one of {BEARING_FRAMES}, got {self.frame!r}")
         sigma = _float(self.sigma, kind, "sigma")
         if not MIN_SIGMA <= sigma <= MAX_SIGMA:
-            raise _fail(kind, "sigma", f"must be in [{MIN_SIGMA:g}, pi/3] rad, got {sigma:g}")
+            raise _fail(kind, "sigma", f"must be in [{MIN_SIGMA:g}, pi/4] rad, got {sigma:g}")
         object.__setattr__(self, "sigma", sigma)
         object.__setattr__(self, "sensor", _str(self.sensor, kind, "sensor"))
         object.__setattr__(self, "seq", _int(self.seq, kind, "seq"))

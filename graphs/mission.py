@@ -22,9 +22,10 @@ from robustloc.graphs.models import BearingNoise, MotionNoise, uniform_std
 from robustloc.graphs.records import BEARING_STD_MAX
 
 FRAMES = ("world", "body")
-#: deg: the widest bearing error bound a mission may have: its std (bound / sqrt(3), which
-#: every noise kind keeps) at most the estimators' BEARING_STD_MAX
-MAX_BEARING_BOUND_DEG = math.degrees(BEARING_STD_MAX) * math.sqrt(3.0)
+#: deg: the widest bearing error bound a mission may have: the largest tenth of a degree
+#: whose std (bound / sqrt(3), which every noise kind keeps) is within the estimators'
+#: BEARING_STD_MAX (45 deg; 77.94 deg exactly)
+MAX_BEARING_BOUND_DEG = math.floor(10.0 * math.degrees(BEARING_STD_MAX) * math.sqrt(3.0)) / 10.0
 
 
 @dataclass(frozen=True)
@@ -62,9 +63,9 @@ class MissionModel:
         finite("step", positive=True)
         for name in ("step_rel_bound", "heading_bound_deg", "bearing_bound_deg", "model_sigma"):
             finite(name)
-        if self.bearing_std > BEARING_STD_MAX:
+        if self.bearing_bound_deg > MAX_BEARING_BOUND_DEG:
             raise ConfigError(f"mission {self.name!r}: bearing_bound_deg must be in (0, {MAX_BEARING_BOUND_DEG:.1f}] "
-                              f"deg (a bearing std of at most 60 deg), got {self.bearing_bound_deg!r}")
+                              f"deg (a bearing std of at most 45 deg), got {self.bearing_bound_deg!r}")
         if self.sensor_frame not in FRAMES:
             raise ConfigError(f"mission {self.name!r}: sensor_frame must be 'world' or 'body', got {self.sensor_frame!r}")
         try:

@@ -81,7 +81,7 @@ class EstimatorConfig:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"EstimatorConfig.{name} must be a finite positive number, got {v!r}")
         if self.bearing_std > BEARING_STD_MAX:
-            raise InputError(f"EstimatorConfig.bearing_std must be at most pi/3 rad, got {self.bearing_std!r}")
+            raise InputError(f"EstimatorConfig.bearing_std must be at most pi/4 rad, got {self.bearing_std!r}")
         if self.heading_std is not None and not (math.isfinite(self.heading_std) and self.heading_std > 0):
             raise InputError(f"EstimatorConfig.heading_std must be positive, got {self.heading_std!r}")
         if not (isinstance(self.lag, int) and self.lag >= 3):
@@ -113,11 +113,12 @@ class EstimatorConfig:
 #: sigma^2) within what iSAM2's Cholesky factors beside the odometry's std floor
 #: (factors.ODOMETRY_STD_FLOOR)
 BEARING_STD_FLOOR = 1e-6
-#: widest bearing std the estimators model (rad, 60 deg): wider, a Gaussian on the circle is
+#: widest bearing std the estimators model (rad, 45 deg): wider, a Gaussian on the circle is
 #: nearly uniform yet still "prefers" some directions, and noise alone can place an
-#: "observable" source among the robot's own positions (bearings uniform within +-150 deg,
-#: std 1.51 rad: 1 run of 12; +-180 deg: 4 of 12; none of 48 at +-100 deg, std 0.98 rad)
-BEARING_STD_MAX = math.pi / 3
+#: "observable" source among the robot's own positions (paper-2016 with bearings uniform
+#: within +-180 deg, std 104 deg: 4 runs of 12; +-150 deg: 1 of 12; +-103.9 deg, std 60 deg:
+#: 1 of 72; none of 48 at +-90 or +-100 deg)
+BEARING_STD_MAX = math.pi / 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -317,7 +318,7 @@ class EstimatorBase:
             raise InputError(f"bearing frame must be 'world' or 'body', got {frame!r}")
         s = self.config.bearing_std if sigma is None else float(sigma)
         if not (math.isfinite(s) and 0.0 < s <= BEARING_STD_MAX):
-            raise InputError(f"bearing sigma must be in (0, pi/3] rad, got {sigma!r}")
+            raise InputError(f"bearing sigma must be in (0, pi/4] rad, got {sigma!r}")
         s = max(s, BEARING_STD_FLOOR)
         k = tr.last if pose_index is None else pose_index
         if not isinstance(k, int) or not 0 <= k <= tr.last:

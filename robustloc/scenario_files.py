@@ -39,7 +39,7 @@ NUMERIC_KEYS: dict[str, tuple[float, bool, float, bool, str]] = {
     "step": (STEP_RANGE_M[0], True, STEP_RANGE_M[1], True, "m"),
     "step_rel_bound": (0.0, True, 1.0, True, ""),
     "heading_bound_deg": (0.0, True, 180.0, True, "deg"),
-    "bearing_bound_deg": (0.0, False, MAX_BEARING_BOUND_DEG, True, "deg"),   # a std of at most 60 deg
+    "bearing_bound_deg": (0.0, False, MAX_BEARING_BOUND_DEG, True, "deg"),   # a std of at most 45 deg
     "bearing_dof": (2.0, False, MAX_BEARING_DOF, True, ""),
     "outlier_rate": (0.0, True, 1.0, False, ""),
     "model_sigma": (0.0, True, MAX_COORDINATE_M, True, "m"),

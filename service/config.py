@@ -250,7 +250,7 @@ def _validate(c: ServiceConfig) -> None:
         if not 0 <= getattr(c, name) <= MAX_COUNT:
             raise ConfigError(f"{name} must be in 0..{MAX_COUNT}, got {getattr(c, name)}")
     if not math.isfinite(c.sigma_floor) or not (c.sigma_floor == -1.0 or 0.0 <= c.sigma_floor <= BEARING_STD_MAX):
-        raise ConfigError(f"sigma_floor must be -1 (the scenario's bearing std) or in [0, pi/3] rad, got {c.sigma_floor}")
+        raise ConfigError(f"sigma_floor must be -1 (the scenario's bearing std) or in [0, pi/4] rad, got {c.sigma_floor}")
     nonneg = ("step", "covariance_budget", "arrival_tolerance", "reorder_window", "backlog_grace")
     positive = ("arrival_timeout", "bearing_timeout", "heartbeat_timeout", "command_retry")
     for name in nonneg + positive:

@@ -274,7 +274,7 @@ def test_every_numeric_scenario_key_is_checked_in_the_unit_written(tmp_path, key
 
 
 def test_a_scenario_built_in_code_names_the_key_too():
-    with pytest.raises(ConfigError, match=r"scenario 'paper-2016': bearing_bound_deg must be in \(0, 103.923\] deg, got 0"):
+    with pytest.raises(ConfigError, match=r"scenario 'paper-2016': bearing_bound_deg must be in \(0, 77.9\] deg, got 0"):
         load_scenario("paper-2016").with_(bearing_bound_deg=0)
 
 

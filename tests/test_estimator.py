@@ -565,7 +565,7 @@ def test_the_implicit_estimate_is_observable_only_once_the_data_bound_its_range(
 
 
 def test_a_bearing_wider_than_the_model_can_use_is_refused():
-    """Bearings of std above BEARING_STD_MAX (60 deg) are refused by the estimator, the wire
+    """Bearings of std above BEARING_STD_MAX (45 deg) are refused by the estimator, the wire
     and the mission model alike (bridges cannot import graphs: the constants must agree)."""
     from robustloc.bridges.messages import MAX_SIGMA
     from robustloc.graphs.mission import MAX_BEARING_BOUND_DEG, MissionModel
@@ -576,11 +576,11 @@ def test_a_bearing_wider_than_the_model_can_use_is_refused():
     est = E.GraphEstimator()
     est.add_vehicle(1, (0.0, 0.0, 0.0))
     est.add_bearing(1, 0.5, sigma=BEARING_STD_MAX)
-    with pytest.raises(InputError, match="pi/3"):
-        est.add_bearing(1, 0.6, sigma=1.5)
+    with pytest.raises(InputError, match="pi/4"):
+        est.add_bearing(1, 0.6, sigma=1.0)
     assert len(est.bearings) == 1
     with pytest.raises(InputError, match="bearing_std"):
-        E.EstimatorConfig(bearing_std=1.5)
+        E.EstimatorConfig(bearing_std=1.0)
     MissionModel(name="widest", bearing_bound_deg=MAX_BEARING_BOUND_DEG)
     with pytest.raises(ConfigError, match="bearing_bound_deg"):
-        MissionModel(name="too-wide", bearing_bound_deg=150.0)
+        MissionModel(name="too-wide", bearing_bound_deg=90.0)

@@ -44,7 +44,7 @@ def test_schemas_refuse_what_the_decoders_refuse():
     good = {"type": "bearing", "schema": 1, "vehicle": 1, "time": 1.0, "azimuth": 0.5, "frame": "world",
             "sigma": 0.1}
     assert v["bearing"].is_valid(good)
-    for bad in ({"frame": "north"}, {"sigma": 0.0}, {"sigma": 1.5}, {"vehicle": 256}, {"time": "now"},
+    for bad in ({"frame": "north"}, {"sigma": 0.0}, {"sigma": 1.0}, {"vehicle": 256}, {"time": "now"},
                 {"type": "plan"}):
         assert not v["bearing"].is_valid({**good, **bad}), bad
         with pytest.raises(RobustlocError):   # the decoder refuses it too
