@@ -10,7 +10,9 @@ Commands: :class:`SetMode` (``MAV_CMD_DO_SET_MODE`` in a COMMAND_LONG, custom mo
 (``SET_POSITION_TARGET_LOCAL_NED``, type_mask 3580: position only), :class:`RequestMessage`
 (``MAV_CMD_REQUEST_MESSAGE``).
 Telemetry: :class:`Heartbeat`, :class:`LocalPosition`, :class:`Attitude`,
-:class:`CommandAck`, :class:`SystemTime`, :class:`StatusText`, :class:`GlobalOrigin`.
+:class:`CommandAck`, :class:`SystemTime`, :class:`StatusText`, :class:`GlobalOrigin`,
+:class:`MissionAck`, :class:`MissionRequest`, and the guided target the vehicle reports,
+:class:`ReportedTarget`.
 """
 
 from __future__ import annotations
@@ -175,7 +177,12 @@ class CommandAck:
 
     def for_other_than(self, system: int) -> bool:
         """It answers a command of a system other than ``system`` (another ground station)."""
-        return self.target_system not in (0, system)
+        return _answers_other(self.target_system, system)
+
+
+def _answers_other(target_system: int, system: int) -> bool:
+    """A reply addressed to ``target_system`` answers a system other than ``system`` (0: to nobody in particular)."""
+    return target_system not in (0, system)
 
 
 @dataclass(frozen=True)
@@ -202,7 +209,50 @@ class GlobalOrigin:
     alt: float
 
 
-Telemetry = Heartbeat | LocalPosition | Attitude | CommandAck | SystemTime | StatusText | GlobalOrigin
+@dataclass(frozen=True)
+class MissionAck:
+    """MISSION_ACK: ``result`` (MAV_MISSION_RESULT), ``target_system`` (the system it
+    answers), ``mission_type`` (0: the mission, which a guided waypoint belongs to; 1
+    fence, 2 rally)."""
+
+    result: int
+    target_system: int
+    mission_type: int = 0
+
+    @property
+    def accepted(self) -> bool:
+        return self.result == M.MAV_MISSION_ACCEPTED
+
+    def for_other_than(self, system: int) -> bool:
+        """It answers a system other than ``system`` (another ground station)."""
+        return _answers_other(self.target_system, system)
+
+
+@dataclass(frozen=True)
+class MissionRequest:
+    """MISSION_REQUEST(_INT): the vehicle asks ``target_system`` for an item of a mission
+    upload (a guided waypoint is never asked for, only answered with a MISSION_ACK)."""
+
+    target_system: int
+
+
+#: POSITION_TARGET_* type_mask bits that say x or y is not given
+_POSITION_IGNORED = 1 | 2
+
+
+@dataclass(frozen=True)
+class ReportedTarget:
+    """The destination the vehicle reports it is driving to: ``geodetic`` (POSITION_TARGET_
+    GLOBAL_INT, what ArduPilot Rover streams in GUIDED, AUTO and RTL) ``a``, ``b`` = lat,
+    lon deg; else (POSITION_TARGET_LOCAL_NED, frame LOCAL_NED) x north, y east m."""
+
+    a: float
+    b: float
+    geodetic: bool
+
+
+Telemetry = (Heartbeat | LocalPosition | Attitude | CommandAck | SystemTime | StatusText | GlobalOrigin
+             | MissionAck | MissionRequest | ReportedTarget)
 
 
 def decode(msg: Any) -> Telemetry | None:
@@ -221,6 +271,15 @@ def decode(msg: Any) -> Telemetry | None:
         return SystemTime(msg.time_unix_usec / 1e6, msg.time_boot_ms / 1000.0)
     if kind == "GPS_GLOBAL_ORIGIN":   # degE7, degE7, mm
         return GlobalOrigin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude / 1000.0)
+    if kind == "MISSION_ACK":
+        return MissionAck(int(msg.type), int(msg.target_system), int(getattr(msg, "mission_type", 0) or 0))
+    if kind in ("MISSION_REQUEST", "MISSION_REQUEST_INT"):
+        return MissionRequest(int(msg.target_system))
+    if kind == "POSITION_TARGET_GLOBAL_INT" and not msg.type_mask & _POSITION_IGNORED:
+        return ReportedTarget(msg.lat_int * 1e-7, msg.lon_int * 1e-7, True)
+    if kind == "POSITION_TARGET_LOCAL_NED" and not msg.type_mask & _POSITION_IGNORED \
+            and msg.coordinate_frame == M.MAV_FRAME_LOCAL_NED:
+        return ReportedTarget(float(msg.x), float(msg.y), False)
     if kind == "STATUSTEXT":
         text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
         return StatusText(text.rstrip("\x00"))

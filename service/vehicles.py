@@ -60,6 +60,9 @@ from robustloc.bridges.autopilot import (
     GoTo,
     Heartbeat,
     LocalPosition,
+    MissionAck,
+    MissionRequest,
+    ReportedTarget,
     RequestMessage,
     SetMode,
     TAKEOVER_COMMANDS,
@@ -88,6 +91,13 @@ NOT_READY_COMMANDS = 5
 MAX_OTHER_SYSTEMS = 8
 #: two vehicles' EKF origins further apart than this (m) put their local frames apart
 ORIGINS_AGREE_M = 0.05
+#: a guided target the vehicle reports is one the service sent when within this (m) of it,
+#: plus TARGET_REPORT_REL of its distance from the origin: degE7 rounds to 1.1 cm, and an
+#: autopilot's own flat-earth conversion drifts from ours by a part in 1e4 over kilometres
+TARGET_REPORT_M = 0.05
+TARGET_REPORT_REL = 1e-3
+#: the service's own targets remembered per vehicle until one it sent later is reported
+OWN_TARGETS = 64
 
 
 class Link(enum.StrEnum):
@@ -177,6 +187,12 @@ class VehicleState:
     #: a mode or arming change the service commanded and no heartbeat has shown yet:
     #: (mode or None, armed or None, wall s it was sent)
     own_change: tuple[int | None, bool | None, float] | None = None
+    #: targets (x, y m) the service sent, oldest first, from the one the vehicle last reported
+    #: on (:meth:`reports_own_target`)
+    own_targets: deque = field(default_factory=lambda: deque(maxlen=OWN_TARGETS))
+    own_target_wall: float | None = None   # wall s the first of them was sent
+    target_shown: bool = False       # a report has shown one of them
+    mission_requests: dict = field(default_factory=dict)   # system -> wall of the vehicle's last MISSION_REQUEST to it
     steps: int = 0
     last_bearing_time: float = -math.inf
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
@@ -241,6 +257,31 @@ class VehicleState:
         """A heartbeat of ``mode`` / ``armed`` shows the change the service commanded itself."""
         want = self.own_change
         return want is not None and (want[0] is None or want[0] == mode) and (want[1] is None or want[1] == armed)
+
+    def expect_target(self, x: float, y: float, now: float) -> None:
+        """The service sends the vehicle the target (x, y) m now: a report of it is its own."""
+        if not self.own_targets:
+            self.own_target_wall = now
+        if not self.own_targets or self.own_targets[-1] != (x, y):
+            self.own_targets.append((x, y))
+
+    def forget_targets(self) -> None:
+        """The vehicle's destination is no longer the service's (an operator had it): the
+        next target sent starts the list again."""
+        self.own_targets.clear()
+        self.own_target_wall, self.target_shown = None, False
+
+    def reports_own_target(self, x: float, y: float) -> bool:
+        """A reported destination (x, y) m is one of the service's targets (TARGET_REPORT_M);
+        the ones sent before it are forgotten (the vehicle has gone past them)."""
+        for i in range(len(self.own_targets) - 1, -1, -1):
+            tx, ty = self.own_targets[i]
+            if math.hypot(x - tx, y - ty) <= TARGET_REPORT_M + TARGET_REPORT_REL * math.hypot(tx, ty):
+                for _ in range(i):
+                    self.own_targets.popleft()
+                self.target_shown = True
+                return True
+        return False
 
     def seen(self, key: tuple) -> float | None:
         """The azimuth accepted under ``key``, or None."""
@@ -332,6 +373,13 @@ class VehicleControl:
                 if vs.own_change is not None and tm.command in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM):
                     vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
                 self.reject("mavlink", f"vehicle {vehicle} refused command {tm.command}: result {tm.result}")
+        elif isinstance(tm, ReportedTarget):
+            self._on_reported_target(vs, tm, now)
+        elif isinstance(tm, MissionRequest):
+            if tm.target_system in vs.mission_requests or len(vs.mission_requests) < MAX_OTHER_SYSTEMS:
+                vs.mission_requests[tm.target_system] = now
+        elif isinstance(tm, MissionAck):
+            self._on_mission_ack(vs, tm, now)
         elif isinstance(tm, SystemTime):
             if tm.unix > 0 and math.isfinite(tm.unix):
                 # time_boot_ms is floored to the ms, so every sample's unix - boot is at or
@@ -356,6 +404,52 @@ class VehicleControl:
             return
         self.counters["mavlink.other_station_command"] += 1
         self._taken_by_station(vs, f"system {msg.get_srcSystem()} sent it {what}")
+
+    def _on_mission_ack(self, vs: VehicleState, ack: MissionAck, now: float) -> None:
+        """A MISSION_ACK the vehicle sent another system: accepting a mission item it never
+        asked for is a guided waypoint ("fly to here": MISSION_ITEM_INT current = 2, as
+        MAVProxy, Mission Planner and QGroundControl send it over their own link), a
+        takeover. The ack that ends a mission upload follows the vehicle's MISSION_REQUESTs
+        to that station and is none (AUTO, to fly it, shows in the heartbeat)."""
+        if not ack.for_other_than(self.config.system_id) or not ack.accepted \
+                or ack.mission_type != M.MAV_MISSION_TYPE_MISSION:
+            return
+        self.counters["mavlink.mission_ack_for_other"] += 1
+        asked = vs.mission_requests.pop(ack.target_system, None)
+        if asked is not None and now - asked <= self.config.heartbeat_timeout:
+            return
+        self._taken_by_station(vs, f"system {ack.target_system} gave it a guided waypoint (MISSION_ACK accepted)")
+
+    def _on_reported_target(self, vs: VehicleState, rt: ReportedTarget, now: float) -> None:
+        """The destination the vehicle reports in GUIDED (ArduPilot Rover streams
+        POSITION_TARGET_GLOBAL_INT in its extended-status group): one the service did not
+        send is an operator's "fly to here" over a link the service does not hear
+        (SET_POSITION_TARGET_*, DO_REPOSITION, a guided waypoint), a takeover. The service's
+        own targets are expected (:meth:`VehicleState.reports_own_target`): re-sends, the
+        previous one until the next is taken, and before a report has shown one of them
+        (at the start, after a resume) whatever the vehicle had, for ``heartbeat_timeout`` s
+        after the first was sent. Judged only while the service drives it in GUIDED and has
+        sent it a target; a geodetic report waits for the vehicle's EKF origin."""
+        if not self._commanding(vs) or vs.mode != GUIDED or not vs.own_targets:
+            return
+        if rt.geodetic:
+            if vs.origin is None:
+                self.counters["vehicle.target_report_unplaced"] += 1
+                return
+            x, y = geodetic_to_local(rt.a, rt.b, vs.origin[0], vs.origin[1])
+        else:
+            x, y = rt.a, rt.b
+        if not (math.isfinite(x) and math.isfinite(y)):
+            self.reject("mavlink", f"vehicle {vs.vehicle} reported a target that is not finite", publish=False)
+            return
+        if vs.reports_own_target(x, y):
+            return
+        if not vs.target_shown and self._waited(vs.own_target_wall, now) <= self.config.heartbeat_timeout:
+            self.counters["vehicle.target_report_before_own"] += 1
+            return   # the service's first target may not have reached it yet
+        ox, oy = vs.own_targets[-1]
+        self._taken_by_station(vs, f"it reports a guided target ({x:.2f}, {y:.2f}) m the service did not send "
+                                   f"(its own: ({ox:.2f}, {oy:.2f}) m)")
 
     def _taken_by_station(self, vs: VehicleState, reason: str) -> None:
         """Another ground station drove ``vs``: paused by its operator, if the service drives it."""
@@ -714,6 +808,7 @@ class VehicleControl:
     def release_operator(self, vs: VehicleState, now: float, reason: str) -> None:
         """Hand ``vs`` back to the service (an explicit resume): journaled, then configure."""
         vs.control, vs.control_reason = Control.SERVICE, ""
+        vs.forget_targets()   # the operator's destination stands until the service's next target
         self.counters["vehicle.resumed"] += 1
         self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": reason},
                             vehicle=vs.vehicle)
@@ -731,5 +826,6 @@ class VehicleControl:
         vs.target_wall = now
         self.counters["command.target_resent" if resend else "command.target"] += 1
         stamp = int(1000 * (vs.telemetry_time if vs.telemetry else 0.0))
+        vs.expect_target(x, y, now)
         self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, GoTo(x, y, stamp)))
         self.out.commands_sent()

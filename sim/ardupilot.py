@@ -50,7 +50,8 @@ SAME_TARGET_M = 1e-6  # m: a target this close to the current destination is the
 ORIGIN_LAT, ORIGIN_LON, ORIGIN_ALT_M = ARDUPILOT_SITL_HOME
 
 STREAM_PARAMS = {  # SRx_ stream rate parameter -> messages (ArduPilot stream groups)
-    "SR0_EXT_STAT": ("SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT"),
+    # POSITION_TARGET_GLOBAL_INT: only while the mode has a destination (GUIDED once given one, RTL)
+    "SR0_EXT_STAT": ("SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT", "POSITION_TARGET_GLOBAL_INT"),
     "SR0_POSITION": ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"),
     "SR0_EXTRA1": ("ATTITUDE",),
 }
@@ -61,4 +62,7 @@ DATA_STREAMS = {  # REQUEST_DATA_STREAM stream id -> SRx_ parameter
 }
 #: messages whose interval a GCS may set or query
 STREAMABLE = ("HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
-              "ATTITUDE")
+              "ATTITUDE", "POSITION_TARGET_GLOBAL_INT")
+#: POSITION_TARGET_GLOBAL_INT type_mask as Rover sends it: position only (velocity,
+#: acceleration, yaw and yaw rate ignored, and the top four bits set)
+TARGET_REPORT_MASK = 8 | 16 | 32 | 64 | 128 | 256 | 1024 | 2048 | 0xF000

@@ -103,6 +103,9 @@ class Rover(RoverMotion):
         self.streams = telemetry.Streams(self.params)
         self.origin = telemetry.DEFAULT_ORIGIN   # the EKF origin (lat deg, lon deg, alt m), set at start
         self._last_stationary_bearing: tuple[int, float] | None = None
+        #: the GUIDED destination (m, LOCAL_NED) since the last mode change; None: none given
+        #: yet (Rover enters GUIDED stopped, with no destination to report)
+        self.guided_target: np.ndarray | None = None
 
     # --- outputs -----------------------------------------------------------------------
 
@@ -144,6 +147,7 @@ class Rover(RoverMotion):
         self.boot_us = self.time_us
         self.reboots += 1
         self.mode = self._initial_mode()
+        self.guided_target = None
         self.streams.reset()
         self._last_stationary_bearing = None
         self._truth("reboot")
@@ -219,7 +223,14 @@ class Rover(RoverMotion):
         return telemetry.build(self._mav, name, time_ms=self.time_ms, mode=self.mode, armed=self.armed,
                                failsafe=self.failsafe_triggered, belief=self.belief, heading=self.belief_heading,
                                velocity=self.velocity, unix_us=self.unix_at_zero_us + self.time_us,
-                               origin=self.origin)
+                               origin=self.origin, target=self.destination())
+
+    def destination(self) -> np.ndarray | None:
+        """Where the mode drives to, as Rover reports it (POSITION_TARGET_GLOBAL_INT): the
+        GUIDED target once one was given, home in RTL; None in every other mode."""
+        if self.mode == Mode.GUIDED:
+            return self.guided_target
+        return self.home if self.mode in (Mode.RTL, Mode.SMART_RTL) else None
 
     def _send_position(self) -> None:
         self._send(self._build("LOCAL_POSITION_NED"))
@@ -293,6 +304,7 @@ class Rover(RoverMotion):
             return False
         self._stop()
         self.mode = mode
+        self.guided_target = None
         if mode in (Mode.RTL, Mode.SMART_RTL):  # SMART_RTL has no recorded path here: straight home like RTL
             self._start_leg(self.home.copy(), LegKind.RTL)
         self.text(M.MAV_SEVERITY_INFO, f"Mode {name}" + ("" if reason == "GCS" else f" ({reason})"))
@@ -531,6 +543,7 @@ class Rover(RoverMotion):
             self.text(M.MAV_SEVERITY_WARNING, "Target rejected: out of range")   # outside valid lat/lng
             return False
         target = np.asarray(target, dtype=float)
+        self.guided_target = target
         same = self.leg.belief_end if self.leg is not None else None if self.legs_started == 0 else self.belief
         if same is not None and float(np.max(np.abs(target - same))) <= SAME_TARGET_M:
             # the destination it already has (a ground station's or a restarted companion's

@@ -3,7 +3,8 @@
 Messages report the vehicle as ArduPilot Rover does: HEARTBEAT (mode, armed, failsafe),
 LOCAL_POSITION_NED (m, m/s) and ATTITUDE (yaw, rad) of the dead-reckoned belief in the
 LOCAL_NED plane (x north, y east), GLOBAL_POSITION_INT (degE7, mm, cm/s, cdeg) of the
-same belief about the EKF origin, SYS_STATUS, SYSTEM_TIME, and on request
+same belief about the EKF origin, SYS_STATUS, SYSTEM_TIME, POSITION_TARGET_GLOBAL_INT
+(the mode's destination, while it has one), and on request
 AUTOPILOT_VERSION, HOME_POSITION and GPS_GLOBAL_ORIGIN (both also once at boot, when
 the EKF origin is set, as ArduPilot broadcasts them); STATUSTEXT and the refusal of
 MAVLink FTP. ``time_ms`` is ``time_boot_ms``.
@@ -26,7 +27,8 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from robustloc.bridges.geodesy import geodetic_to_local, local_to_geodetic
 from robustloc.errors import InputError
 from robustloc.sim.ardupilot import (CAPABILITIES, DATA_STREAMS, FLIGHT_SW_VERSION, ORIGIN_ALT_M,
-                                     ORIGIN_LAT, ORIGIN_LON, STREAM_PARAMS, STREAMABLE, Mode)
+                                     ORIGIN_LAT, ORIGIN_LON, STREAM_PARAMS, STREAMABLE, TARGET_REPORT_MASK,
+                                     Mode)
 from robustloc.sim.params import ParamTable
 
 # HEARTBEAT base_mode flags by mode (as ArduPilot Rover sets them)
@@ -87,10 +89,12 @@ def global_origin(mav: Any, origin: tuple[float, float, float], unix_us: int = 0
 
 def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsafe: bool, belief: np.ndarray,
           heading: float, velocity: np.ndarray, unix_us: int = 0,
-          origin: tuple[float, float, float] = DEFAULT_ORIGIN) -> Any:
+          origin: tuple[float, float, float] = DEFAULT_ORIGIN, target: np.ndarray | None = None) -> Any:
     """The streamed message ``name`` (one of STREAMABLE) of the believed pose (m, rad) and
     velocity (m/s) about the EKF ``origin``; ``unix_us``: the GPS clock's Unix time for
-    SYSTEM_TIME (0 = none, as ArduPilot before a GPS fix); None for another name."""
+    SYSTEM_TIME (0 = none, as ArduPilot before a GPS fix); ``target``: the destination of
+    the mode (m, LOCAL_NED; None: it has none, and POSITION_TARGET_GLOBAL_INT is not sent,
+    as Rover's get_desired_location); None for another name."""
     t = time_ms
     if name == "HEARTBEAT":
         return mav.heartbeat_encode(M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base_mode(mode, armed),
@@ -115,6 +119,12 @@ def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsaf
                                      0, 0, 0, 0, 0, 0)
     if name == "SYSTEM_TIME":
         return mav.system_time_encode(int(unix_us), t)
+    if name == "POSITION_TARGET_GLOBAL_INT":
+        if target is None:
+            return None
+        lat, lon = latlon(target, origin)
+        return mav.position_target_global_int_encode(t, M.MAV_FRAME_GLOBAL, TARGET_REPORT_MASK, int(round(lat * 1e7)),
+                                                     int(round(lon * 1e7)), float(origin[2]), 0, 0, 0, 0, 0, 0, 0, 0)
     if name == "GPS_RAW_INT":   # a 3D fix at the believed position, as ArduPilot's SITL GPS reports
         lat, lon = latlon(belief, origin)
         speed = float(np.hypot(velocity[0], velocity[1]))

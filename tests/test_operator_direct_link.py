@@ -1,0 +1,144 @@
+"""A ground station on its own link to the vehicle (a telemetry radio: the service hears
+only what the vehicle sends) takes it with a "fly to here": the guided waypoint's
+MISSION_ACK, or the destination the vehicle reports (POSITION_TARGET_GLOBAL_INT, as
+ArduPilot Rover streams it in GUIDED), pauses it; the service's own targets never do
+(docs/reliability.md#a-ground-station-on-its-own-link)."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from conftest import free_port, open_zenoh_pair, query_json, wait_until
+from robustloc.bridges import keys
+from robustloc.bridges.autopilot import GUIDED, RTL
+from robustloc.bridges.geodesy import local_to_geodetic
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.sim.ardupilot import POSITION_ONLY_MASK
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+STANDS = 3.0   # s the operator's choice must stand: past the arrival timeout and re-sends
+
+
+def _send_goto(gcs, kind: str, goal, origin) -> None:
+    """What a ground station sends for "fly to here" at ``goal`` (m, LOCAL_NED)."""
+    lat, lon = local_to_geodetic(goal[0], goal[1], origin[0], origin[1])
+    lat_i, lon_i = int(round(lat * 1e7)), int(round(lon * 1e7))
+    if kind == "mission-item":      # MAVProxy guided, Mission Planner Fly To Here, QGC go-to
+        gcs.mav.mission_item_int_send(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, 2, 1,
+                                      0, 0, 0, 0, lat_i, lon_i, 0, 0)
+    elif kind == "global":
+        gcs.mav.set_position_target_global_int_send(0, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                                    POSITION_ONLY_MASK, lat_i, lon_i, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    else:
+        gcs.mav.set_position_target_local_ned_send(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
+                                                   goal[0], goal[1], 0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+
+@pytest.mark.parametrize("kind,why", [("mission-item", "guided waypoint (MISSION_ACK accepted)"),
+                                      ("global", "reports a guided target"),
+                                      ("local", "reports a guided target")])
+def test_a_fly_to_here_over_the_stations_own_link_pauses_the_vehicle_and_stands(tmp_path, kind, why):
+    port = free_port("udp")
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=0, candidates=36, journal=str(tmp_path / "j.db"),
+                           arrival_timeout=1.0)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=7, lockstep=False,
+                                                         udp=(f"udpout:127.0.0.1:{port}",)), session=pair.b)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            assert gcs.wait_heartbeat(timeout=10)
+            vs, c = svc.core.vehicles[1], svc.core.counters
+            assert wait_until(lambda: vs.steps >= 3, 30), "the mission did not start"
+            here = sitl.state().believed
+            goal = (here[0] + 0.5, here[1])
+            # one "fly to here" may cross the service's next target on the wire and lose to
+            # it before any report shows it (docs: what is not detected); the operator clicks again
+            deadline = time.monotonic() + 15
+            while vs.control != "paused-by-operator" and time.monotonic() < deadline:
+                _send_goto(gcs, kind, goal, sitl.rover.origin)
+                wait_until(lambda: vs.control == "paused-by-operator", 1.0)
+            assert vs.control == "paused-by-operator", "the operator's fly-to-here was not seen"
+            assert why in vs.control_reason, vs.control_reason
+            health = query_json(pair.b, keys.service_queryable("robustloc", "health"))
+            assert health["vehicles_paused_by_operator"] == [1]
+            sent = c["command.target"], c["command.target_resent"]
+            _send_goto(gcs, kind, goal, sitl.rover.origin)   # the operator's last word stands
+            assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 15), sitl.state()
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < STANDS:
+                assert (c["command.target"], c["command.target_resent"]) == sent
+                time.sleep(0.05)
+            assert math.dist(sitl.state().believed[:2], goal) < 0.02 and sitl.state().mode == GUIDED
+    finally:
+        gcs.close()
+        pair.b.close()
+        pair.a.close()
+
+
+def test_the_services_own_targets_reported_back_are_never_an_operator(tmp_path):
+    """A whole mission with the destination reported at 10 Hz (each of the service's
+    targets seen many times, the previous one after the next was sent), then a resume
+    after a takeover while the vehicle still reports the operator's destination."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=40, candidates=36, journal=str(tmp_path / "j.db"))
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=5, lockstep=False,
+                                                         params=(("SR0_EXT_STAT", 10),)), session=pair.b)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs, c = svc.core.vehicles[1], svc.core.counters
+            assert wait_until(lambda: vs.steps >= 20, 60), "the mission did not go on"
+            assert c["mavlink.POSITION_TARGET_GLOBAL_INT"] >= 10, dict(c)
+            assert vs.control == "service" and c["vehicle.paused_by_operator"] == 0, vs.control_reason
+            # an operator takes it (its RTL shows in the heartbeat), then sends it back to GUIDED
+            # with a destination of its own, and hands it back
+            with sitl._lock:   # the rover's own thread drives it too
+                sitl.rover.set_mode(RTL)
+            assert wait_until(lambda: vs.control == "paused-by-operator", 5)
+            here = sitl.state().believed
+            goal = (here[0] + 0.2, here[1])
+            with sitl._lock:
+                sitl.rover.set_mode(GUIDED)
+                assert sitl.rover._guided_goto(np.array(goal), time.monotonic())
+            assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 10), sitl.state()
+            reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"),
+                               {"command": "resume", "vehicle": 1})
+            assert reply["ok"], reply
+            assert wait_until(lambda: svc.core.mission == "completed", 60), (svc.core.mission, vs.steps)
+            assert c["vehicle.paused_by_operator"] == 1 and vs.control == "service", vs.control_reason
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_mission_upload_from_a_station_is_not_a_takeover_but_an_unasked_item_is(tmp_path):
+    """What the vehicle sends, through the pymavlink codec: an accepted MISSION_ACK after its
+    MISSION_REQUEST_INTs to that station ends an upload; a fence upload's is another
+    mission type; one with nothing asked first answers a guided waypoint."""
+    from test_faults_reboot import Rovers
+
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        core, vs, mav = rig.core, rig.core.vehicles[1], rig.mav[1]
+        for _ in range(3):
+            rig.step(1)
+        assert vs.control == "service"
+        for seq in range(3):
+            rig.msg(1, mav.mission_request_int_encode(255, 190, seq, M.MAV_MISSION_TYPE_MISSION))
+        rig.msg(1, mav.mission_ack_encode(255, 190, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION))
+        rig.msg(1, mav.mission_ack_encode(255, 190, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_FENCE))
+        rig.msg(1, mav.mission_ack_encode(255, 190, M.MAV_MISSION_ERROR, M.MAV_MISSION_TYPE_MISSION))
+        assert vs.control == "service" and core.counters["mavlink.mission_ack_for_other"] == 1
+        rig.step(1)
+        rig.msg(1, mav.mission_ack_encode(255, 190, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION))
+        assert vs.control == "paused-by-operator" and "system 255" in vs.control_reason
+    finally:
+        rig.journal.close()
