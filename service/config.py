@@ -61,6 +61,17 @@ ON_COMPLETE = ("hold", "disarm", "rtl", "none")
 MIN_STEP = 1e-3
 #: the most steps or re-sends a count may ask for (a 32-bit signed integer, as every JSON reader holds)
 MAX_COUNT = 2**31 - 1
+#: every duration setting, s: (0 is refused, the largest accepted). Finite bounds: a vehicle
+#: silent for longer than the heartbeat timeout is lost, a target not reached in an hour is
+#: re-sent, so no setting can switch either check off for good
+DURATIONS = {
+    "arrival_timeout": (True, 3600.0),
+    "bearing_timeout": (True, 3600.0),
+    "heartbeat_timeout": (True, 120.0),
+    "command_retry": (True, 60.0),
+    "backlog_grace": (False, 600.0),
+    "reorder_window": (False, 60.0),
+}
 RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget",
                 "plan_candidates")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file", "multicast_scouting")
@@ -251,13 +262,15 @@ def _validate(c: ServiceConfig) -> None:
             raise ConfigError(f"{name} must be in 0..{MAX_COUNT}, got {getattr(c, name)}")
     if not math.isfinite(c.sigma_floor) or not (c.sigma_floor == -1.0 or 0.0 <= c.sigma_floor < math.pi):
         raise ConfigError(f"sigma_floor must be -1 (the scenario's bearing std) or in [0, pi) rad, got {c.sigma_floor}")
-    nonneg = ("step", "covariance_budget", "arrival_tolerance", "reorder_window", "backlog_grace")
-    positive = ("arrival_timeout", "bearing_timeout", "heartbeat_timeout", "command_retry")
-    for name in nonneg + positive:
+    nonneg = ("step", "covariance_budget", "arrival_tolerance")
+    for name in nonneg:
         v = getattr(c, name)
-        if not math.isfinite(v) or v < 0 or (name in positive and v == 0):
-            raise ConfigError(f"{name} must be a finite {'positive' if name in positive else 'non-negative'} "
-                              f"number, got {v}")
+        if not math.isfinite(v) or v < 0:
+            raise ConfigError(f"{name} must be a finite non-negative number, got {v}")
+    for name, (positive, hi) in DURATIONS.items():
+        v = getattr(c, name)
+        if not (math.isfinite(v) and (0 < v if positive else 0 <= v) and v <= hi):
+            raise ConfigError(f"{name} must be in {'(0' if positive else '[0'}, {hi:g}] s, got {v:g}")
     if c.step > 1e4 or 0 < c.step < MIN_STEP:
         raise ConfigError(f"step must be 0 (the scenario's) or in {MIN_STEP:g}..1e4 m, got {c.step:g}")
     for name in ("system_id", "component_id"):
