@@ -31,28 +31,35 @@ _REFUSED = {"type": "object", "required": ["ok", "error"],
 #: JSON Schemas of the ``service/{state,config,health,mission}`` replies (docs/api.md)
 REPLY_SCHEMAS = {
     "state": {
-        "title": "ServiceState", "description": "Everything a dashboard needs (service/state).",
-        "type": "object",
-        "required": ["mission", "config", "vehicles", "estimate", "plans", "counters", "journal", "timings"],
-        "properties": {"mission": _MISSION, "config": {"type": "object"}, "vehicles": _INT_MAP,
-                       "estimate": {"type": ["object", "null"]}, "plans": _INT_MAP,
-                       "counters": {"type": "object", "additionalProperties": {"type": "integer"}},
-                       "journal": {"type": "object"}, "timings": {"type": "object"}},
+        "title": "ServiceState",
+        "description": "Everything a dashboard needs (service/state); a get with a payload is refused.",
+        "oneOf": [{
+            "type": "object",
+            "required": ["mission", "config", "vehicles", "estimate", "plans", "counters", "journal", "timings"],
+            "properties": {"mission": _MISSION, "config": {"type": "object"}, "vehicles": _INT_MAP,
+                           "estimate": {"type": ["object", "null"]}, "plans": _INT_MAP,
+                           "counters": {"type": "object", "additionalProperties": {"type": "integer"}},
+                           "journal": {"type": "object"}, "timings": {"type": "object"}}}, _REFUSED],
     },
     "health": {
-        "title": "ServiceHealth", "description": "ok or degraded, and why (service/health).", "type": "object",
-        "required": ["status", "reasons", "worker_alive", "mission", "vehicles_waiting", "vehicles_without_bearings",
-                     "vehicles_lost", "vehicles_rebooted", "uptime_s"],
-        "properties": {"status": {"enum": ["ok", "degraded"]}, "reasons": {"type": "array", "items": {"type": "string"}},
-                       "worker_alive": {"type": "boolean"},
-                       "mission": {"enum": [s.value for s in Mission]},
-                       "vehicles_waiting": {"type": "array", "items": {"type": "integer"}},
-                       "vehicles_without_bearings": {"type": "array", "items": {"type": "integer"}},
-                       "vehicles_lost": {"type": "array", "items": {"type": "integer"}},
-                       "vehicles_rebooted": {"type": "array", "items": {"type": "integer"}},
-                       "vehicles_not_ready": {"type": "array", "items": {"type": "integer"}},
-                       "input_behind": {"type": "boolean"},
-                       "uptime_s": {"type": "number"}, "last_update_age_s": {"type": ["number", "null"]}},
+        "title": "ServiceHealth",
+        "description": "ok or degraded, and why (service/health); a get with a payload is refused.",
+        "oneOf": [{
+            "type": "object",
+            "required": ["status", "reasons", "worker_alive", "mission", "vehicles_waiting",
+                         "vehicles_without_bearings", "vehicles_lost", "vehicles_rebooted", "uptime_s"],
+            "properties": {"status": {"enum": ["ok", "degraded"]},
+                           "reasons": {"type": "array", "items": {"type": "string"}},
+                           "worker_alive": {"type": "boolean"},
+                           "mission": {"enum": [s.value for s in Mission]},
+                           "vehicles_waiting": {"type": "array", "items": {"type": "integer"}},
+                           "vehicles_without_bearings": {"type": "array", "items": {"type": "integer"}},
+                           "vehicles_lost": {"type": "array", "items": {"type": "integer"}},
+                           "vehicles_rebooted": {"type": "array", "items": {"type": "integer"}},
+                           "vehicles_not_ready": {"type": "array", "items": {"type": "integer"}},
+                           "input_behind": {"type": "boolean"},
+                           "uptime_s": {"type": "number"}, "last_update_age_s": {"type": ["number", "null"]}}},
+            _REFUSED],
     },
     "config": {
         "title": "ServiceConfigReply",
@@ -175,18 +182,26 @@ class ServiceApi:
                 self.reject(name, f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
                 raise ConfigError(f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
             try:
-                request = json.loads(payload.decode("utf-8"), parse_constant=_no_constant) if payload else {}
+                # no payload is a read: for service/mission, its status
+                request = json.loads(payload.decode("utf-8"), parse_constant=_no_constant) if payload \
+                    else {"command": "status"} if name == "mission" else {}
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 self.reject(name, f"request is not JSON: {exc}")
                 raise ConfigError(f"request is not JSON: {exc}") from exc
+            if name in ("state", "health"):
+                # reads: a payload makes a get a write, and these have nothing to write
+                why = f"service/{name} is read-only: a get with a payload is a write; send it without one"
+                self.reject(name, why)
+                raise ConfigError(why)
             if name == "config":
                 return {"ok": True, "config": self.change_config(request)}
             if name == "mission":
                 cmd = request.get("command") if isinstance(request, dict) else None
                 veh = request.get("vehicle") if isinstance(request, dict) else None
-                # a field it does not know (a config change sent here by mistake) is refused,
-                # not read as a status request that would answer ok
-                if not isinstance(request, dict) or (cmd is not None and not isinstance(cmd, str)) or (
+                # a field it does not know (a config change sent here by mistake) and a
+                # payload without a command ({}, "") are refused, not read as a status
+                # request that would answer ok (a get without a payload is that read)
+                if not isinstance(request, dict) or not isinstance(cmd, str) or not cmd or (
                         veh is not None and (isinstance(veh, bool) or not isinstance(veh, int))) or (
                         set(request) - {"command", "vehicle"}):
                     usage = ('mission request must be {"command": "start|pause|resume|stop|status"}, '

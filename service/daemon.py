@@ -542,7 +542,7 @@ class Service:
 
     def _on_query(self, name: str, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
-        if name in ("state", "health") or (name == "config" and not payload):
+        if name in ("state", "health", "config") and not payload:   # reads; a payload is the worker's (a write)
             if name == "health":
                 body = self.health()
             else:

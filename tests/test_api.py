@@ -112,3 +112,36 @@ def test_sim_says_where_it_listens_and_warns_when_nothing_can_reach_it():
     assert f"listen ['tcp/127.0.0.1:{port}']" in listening.stdout
     assert "nothing outside this process can reach it" not in listening.stdout
     assert "nothing outside this process can reach it" in alone.stdout
+
+
+def test_a_payload_without_a_command_and_a_payload_to_a_read_are_refused_and_change_nothing(tmp_path):
+    """``service/mission`` with ``{}`` or ``{"command": ""}`` names no command: refused, not
+    answered as a status; ``service/health`` and ``service/state`` are reads, so a get with
+    a payload (a write) is refused there too; without a payload each is answered."""
+    from conftest import open_zenoh_pair, query_json
+
+    from robustloc.service.config import ServiceConfig
+
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    try:
+        with Service(config, session=pair.a) as svc:
+            events, c = svc.core.journal.appended, svc.core.counters
+            mission = keys.service_queryable("robustloc", "mission")
+            for body in ({}, {"command": ""}, {"vehicle": 1}):
+                reply = query_json(pair.b, mission, body)
+                assert reply["ok"] is False and "mission request must be" in reply["error"], (body, reply)
+            assert query_json(pair.b, mission, {"command": "status"})["mission"]["state"] == "idle"
+            replies = list(pair.b.get(mission, timeout=5.0))   # no payload: the status, a read
+            assert json.loads(replies[0].ok.payload.to_bytes())["mission"]["state"] == "idle"
+            for name in ("health", "state"):
+                key = keys.service_queryable("robustloc", name)
+                reply = query_json(pair.b, key, {"command": "stop"})
+                assert reply == {"ok": False, "error": f"service/{name} is read-only: a get with a payload is a "
+                                                       "write; send it without one"}, reply
+                assert "ok" not in query_json(pair.b, key)
+            assert wait_until(lambda: (c["rejected.mission"], c["rejected.health"], c["rejected.state"]) == (3, 1, 1), 5)
+            assert svc.core.mission == "idle" and svc.core.journal.appended == events
+    finally:
+        pair.b.close()
+        pair.a.close()
