@@ -141,6 +141,10 @@ def run_serve(args: argparse.Namespace) -> int:
             subs = [] if view is None else subscribe_view(view, svc.session, config.prefix, service=False, truth=False)
             for line in override_warnings(svc.core.overridden, over, _file_keys(args.config), config.journal):
                 print(line, file=sys.stderr, flush=True)
+            if svc.core.joined:
+                print(f"robustloc serve: warning: the journal {config.journal} holds the mission of vehicles "
+                      f"{sorted(set(config.vehicles) - set(svc.core.joined))}; vehicles {svc.core.joined} join it "
+                      "(each from its first heartbeat)", file=sys.stderr, flush=True)
             print(start_line(svc.core.config, svc.zenoh_where, None if view is None else view.where), flush=True)
             sdnotify.notify(f"READY=1\nSTATUS=serving vehicles {list(config.vehicles)}")
             watchdog = sdnotify.watchdog_interval()

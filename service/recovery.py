@@ -117,6 +117,27 @@ def overridden_settings(asked: ServiceConfig, effective: ServiceConfig) -> dict[
     return out
 
 
+def _check_vehicle_set(events, vehicles: tuple[int, ...], path) -> list[int]:
+    """The vehicles of ``vehicles`` new to the journal's mission (they join it, from their
+    first heartbeat); ConfigError if ``vehicles`` leaves out one the journal has a track of
+    (its poses and bearings are in the graph a restart rebuilds, so dropping it from the
+    mission would lose its steps and targets while its data stays in the estimate)."""
+    steps: dict[int, int] = {}
+    for ev in events:
+        if ev.kind == "vehicle" and ev.vehicle is not None:
+            steps.setdefault(ev.vehicle, 0)
+        elif ev.kind == "bearing" and ev.vehicle in steps and ev.payload.get("completes_step"):
+            steps[ev.vehicle] += 1
+    left_out = sorted(set(steps) - set(vehicles))
+    if left_out:
+        held = ", ".join(f"vehicle {v}: {steps[v]} steps" for v in left_out)
+        both = " ".join(f"--vehicle {v}" for v in sorted(set(steps) | set(vehicles)))
+        raise ConfigError(f"the journal {path} holds the mission of vehicles {sorted(steps)}; vehicles "
+                          f"{list(vehicles)} leave out {left_out} ({held}; their poses and bearings are in its "
+                          f"estimate): give {both} to go on with them, or start a new --journal")
+    return sorted(set(vehicles) - set(steps)) if steps else []
+
+
 def replay_events(events, config: ServiceConfig):
     """Rebuild an estimator from journal events; returns (estimator, snapshots)."""
     est, timed = replay_timed(events, config)
@@ -150,11 +171,13 @@ class Recovery:
         events = list(self.journal.events())
         asked = self.config.with_mission(self.mission_model)
         self.overridden: dict[str, tuple[str, str]] = {}
+        self.joined: list[int] = []   # vehicles this start adds to the journal's mission
         if not events:
             self._build_from(asked)
             self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "start",
                                            "estimator": self.config.estimator_dict()})
             return
+        self.joined = _check_vehicle_set(events, asked.vehicles, self.journal.path)
         self._build_from(journaled_estimator_config(events, asked, where=f"journal {self.journal.path}"))
         plan_from: dict[str, list[float]] = {}   # planning inputs of the last update ...
         planned: set[int] = set()                # ... and the vehicles planned after it

@@ -179,3 +179,44 @@ def test_serve_on_a_journal_warns_for_each_flag_it_overrides_and_starts_with_the
     assert "recorded criterion lookahead-d" in criterion and "config set" in criterion
     assert "recorded lag 10" in lag and "new --journal" in lag
     assert "stopped cleanly" in out
+
+
+def test_a_restart_that_leaves_out_a_vehicle_of_the_journal_is_refused_one_that_adds_one_warns(tmp_path):
+    """Vehicle 1 made a dozen steps; a restart with --vehicle 2 alone would drop its steps and
+    targets while its poses and bearings stay in the rebuilt estimate: refused, one line,
+    nothing written. With --vehicle 1 --vehicle 2 the mission goes on, vehicle 1's steps
+    kept, and the line names vehicle 2 as joining."""
+    path, scenario, live = _recorded_journal(tmp_path)
+    asked = ServiceConfig(vehicles=(1, 2), journal=str(path), max_steps=0, candidates=36, refine=False,
+                          scenario=str(scenario))
+    with Journal(path) as journal:
+        core = ServiceCore(asked, journal, FakeOutputs(), clock=lambda: 300.0)
+        steps = core.vehicles[1].steps
+        assert core.joined == [2] and steps >= 10 and core.vehicles[2].steps == 0
+        assert core.snapshot.source.tolist() == live
+    with Journal(path) as journal:
+        events = len(list(journal.events()))
+    only2 = robustloc("serve", "--vehicle", "2", "--journal", str(path), "--scenario", str(scenario),
+                      "--candidates", "36", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", cwd=tmp_path)
+    err = only2.stderr.strip().splitlines()
+    assert only2.returncode == 1 and len(err) == 1, only2.stderr
+    assert "leave out [1]" in err[0] and f"vehicle 1: {steps} steps" in err[0], err
+    assert "--vehicle 1 --vehicle 2" in err[0] and "Traceback" not in only2.stderr, err
+    with Journal(path) as journal:
+        assert len(list(journal.events())) == events
+    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--vehicle", "1", "--vehicle", "2",
+                             "--journal", str(path), "--scenario", str(scenario), "--candidates", "36",
+                             "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        line = proc.stdout.readline()
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and "vehicles [1, 2]" in line, err
+    joined = [w for w in err.splitlines() if "join it" in w]
+    assert len(joined) == 1 and "vehicles [1]" in joined[0] and "vehicles [2] join it" in joined[0], err
