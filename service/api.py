@@ -147,6 +147,14 @@ class ServiceApi:
             if self.mission == Mission.COMPLETED:
                 self.reject("mission", f"{command}: mission already {self.mission}")
                 raise ConfigError(f"mission already {self.mission}: {self.mission_reason}")
+            out = [v for v, vs in self.vehicles.items() if vs.phase == Phase.OUT]
+            if len(out) == len(self.vehicles):
+                # a rebooted vehicle never rejoins (its clock and maybe its origin are new):
+                # a running mission with nothing to drive would contradict health
+                why = (f"cannot {command}: every vehicle rebooted and is out of the mission (vehicles {out}); "
+                       f"the mission stays {self.mission}: start a new --journal to drive them again")
+                self.reject("mission", why)
+                raise ConfigError(why)
             if vs_one is not None and vs_one.control == Control.OPERATOR:
                 self.release_operator(vs_one, now, f"resume request for vehicle {vehicle}")
             if self.mission != Mission.RUNNING:

@@ -30,7 +30,8 @@ expected until a heartbeat shows it (:attr:`VehicleState.own_change`): it is nev
 for an operator's, and until it shows, a heartbeat from before it does not make the
 vehicle ready.
 
-Mission (:class:`Mission`): idle -> running <-> paused; -> stopped; -> completed. Every
+Mission (:class:`Mission`): idle -> running <-> paused; -> stopped -> running (start,
+resume; refused when every vehicle rebooted); -> completed (terminal). Every
 mission transition is journaled with its cause (:meth:`VehicleControl._set_mission`);
 on completed and stopped, and on shutdown while running, each vehicle the service
 controls gets the ``on_complete`` action (hold, disarm, rtl or none).

@@ -12,7 +12,8 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from conftest import wait_until
+from conftest import query_json, wait_until
+from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
@@ -219,6 +220,13 @@ def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_p
             assert len(rig.targets) == n_targets
             assert svc.core.mission == "stopped"                 # its only vehicle left
             assert svc.core.health(worker_alive=True)["vehicles_rebooted"] == [1]
+            # a start or resume has nothing to drive: refused, saying why; state and health agree
+            for command in ("start", "resume"):
+                reply = query_json(rig.b, keys.service_queryable("robustloc", "mission"), {"command": command})
+                assert reply["ok"] is False and "every vehicle rebooted" in reply["error"], reply
+            health = query_json(rig.b, keys.service_queryable("robustloc", "health"))
+            assert health["mission"] == "stopped" and health["vehicles_rebooted"] == [1]
+            assert "vehicle 1: rebooted, out of the mission" in health["reasons"]
             counters = dict(svc.core.counters)
     finally:
         if gcs is not None:
