@@ -524,3 +524,35 @@ def test_every_command_long_is_acked_and_never_breaks_the_rover(command, params)
     assert acks[0].result in (M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_FAILED, M.MAV_RESULT_UNSUPPORTED,
                               M.MAV_RESULT_DENIED)
     assert np.all(np.isfinite(rover.belief)) and not rover.busy
+
+
+def test_the_destination_is_reported_as_rover_does_only_while_the_mode_has_one(sitl_factory):
+    """POSITION_TARGET_GLOBAL_INT (extended-status stream): none in GUIDED before a target
+    (Rover enters GUIDED stopped), the target about the EKF origin once given, none in HOLD,
+    home in RTL; bridges.autopilot reads it back to the same point."""
+    from robustloc.bridges import autopilot
+    from robustloc.bridges.geodesy import geodetic_to_local
+
+    v, gcs, *_ = sitl_factory(params=(("SR0_EXT_STAT", 10),), lockstep=False)
+    reported = lambda m: m.get_srcSystem() == 1   # noqa: E731
+    guided_armed(gcs)
+    gcs.mark()
+    assert gcs.recv("SYS_STATUS", reported, timeout=3) is not None   # the stream runs ...
+    assert gcs.recv("POSITION_TARGET_GLOBAL_INT", reported, timeout=1.0) is None   # ... with no destination
+    gcs.target(0.3, -0.2)
+    report = gcs.recv("POSITION_TARGET_GLOBAL_INT", reported, timeout=3)
+    assert report is not None and report.coordinate_frame == M.MAV_FRAME_GLOBAL
+    rt = autopilot.decode(report)
+    assert isinstance(rt, autopilot.ReportedTarget) and rt.geodetic
+    x, y = geodetic_to_local(rt.a, rt.b, v.rover.origin[0], v.rover.origin[1])
+    assert math.hypot(x - 0.3, y + 0.2) < 0.012   # degE7 rounding: 1.1 cm at most
+    ack = gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD)
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+    gcs.mark()
+    assert gcs.recv("SYS_STATUS", reported, timeout=3) is not None
+    assert gcs.recv("POSITION_TARGET_GLOBAL_INT", reported, timeout=1.0) is None
+    ack = gcs.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+    home = gcs.recv("POSITION_TARGET_GLOBAL_INT", reported, timeout=3)
+    hx, hy = geodetic_to_local(home.lat_int * 1e-7, home.lon_int * 1e-7, v.rover.origin[0], v.rover.origin[1])
+    assert math.hypot(hx - v.rover.home[0], hy - v.rover.home[1]) < 0.012
