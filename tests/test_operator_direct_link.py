@@ -68,8 +68,8 @@ def test_a_fly_to_here_over_the_stations_own_link_pauses_the_vehicle_and_stands(
                 wait_until(lambda: vs.control == "paused-by-operator", 1.0)
             assert vs.control == "paused-by-operator", "the operator's fly-to-here was not seen"
             assert why in vs.control_reason, vs.control_reason
-            health = query_json(pair.b, keys.service_queryable("robustloc", "health"))
-            assert health["vehicles_paused_by_operator"] == [1]
+            health = keys.service_queryable("robustloc", "health")   # a snapshot, refreshed by the worker
+            assert wait_until(lambda: query_json(pair.b, health)["vehicles_paused_by_operator"] == [1], 5)
             sent = c["command.target"], c["command.target_resent"]
             _send_goto(gcs, kind, goal, sitl.rover.origin)   # the operator's last word stands
             assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 15), sitl.state()
