@@ -36,7 +36,7 @@ import math
 import gtsam
 import numpy as np
 
-from robustloc.graphs.factors import ODOMETRY_STD_FLOOR, robust_weight
+from robustloc.graphs.factors import floored_odometry_covariance, robust_weight
 from robustloc.graphs.models import wrap_angle
 
 #: fewest and most interior keyframes the archive's random-walk bridge is cut at; the
@@ -194,9 +194,7 @@ class Rows:
 def floored_step_covariance(motion, d) -> np.ndarray:
     """World-frame (2, 2) covariance of one commanded displacement ``d``, with the same
     floor as the odometry factor's (so the walk matches the graph)."""
-    q = np.array(motion.step_covariance(math.atan2(d[1], d[0]), float(np.hypot(d[0], d[1]))), dtype=float)
-    q[np.diag_indices(2)] = np.maximum(np.diag(q), ODOMETRY_STD_FLOOR**2)
-    return q
+    return floored_odometry_covariance(motion, d, 1.0)[:2, :2].copy()   # its heading block unused
 
 
 def keyframes(walk: "RandomWalk", anchor: int, source, rows: np.ndarray | None) -> np.ndarray:

@@ -54,12 +54,13 @@ import gtsam
 import numpy as np
 
 from robustloc.errors import EstimationError, InputError, ObservabilityError
-from robustloc.graphs.archive import BearingArchive, RandomWalk, floored_step_covariance
+from robustloc.graphs.archive import BearingArchive, RandomWalk
 from robustloc.graphs.criteria import uncertainty_covariance
 from robustloc.graphs.factors import (
     azimuth_factor,
     bearing_noise,
     body_bearing_factor,
+    floored_odometry_covariance,
     odometry_factor,
     robust_weight,
 )
@@ -269,10 +270,14 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
     def _on_odometry(self, vehicle: int, index: int, d: np.ndarray, heading: float) -> None:
         self._last_vehicle = vehicle
         a, b = pose_key(vehicle, index - 1), pose_key(vehicle, index)
-        f = odometry_factor(a, b, d, heading, self.config.motion, self.config.odometry_heading_std)
-        self._walks[vehicle].add_step(d, floored_step_covariance(self.config.motion, d))
+        c = self.config
+        hstd = c.odometry_heading_std
+        cov = floored_odometry_covariance(c.motion, d, hstd)     # the factor's, and the walk's step
+        f = odometry_factor(a, b, d, heading, c.motion, hstd, covariance=cov)
+        self._walks[vehicle].add_step(d, cov[:2, :2])
         self._pending.append((f, ("odometry",)))
-        self._values.insert(b, gtsam.Pose2(*self.tracks[vehicle].poses[index]))
+        x, y, th = self.tracks[vehicle].poses[index].tolist()
+        self._values.insert(b, gtsam.Pose2(x, y, th))
 
     def _bearing_factor(self, rec: BearingRecord):
         key = pose_key(rec.vehicle, rec.pose_index)

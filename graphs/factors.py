@@ -37,19 +37,16 @@ def azimuth_error(pose: gtsam.Pose2, source: np.ndarray, measured: float, jacobi
     Jacobians (Pose2 tangent = body-frame [dx, dy, dtheta]): ``de/dpose = [-g R, 0]``,
     ``de/ds = g`` with ``g = [-d_y, d_x] / rho^2``.
     """
-    t = pose.translation()
-    dx, dy = source[0] - t[0], source[1] - t[1]
+    sx, sy = source.tolist()
+    dx, dy = sx - pose.x(), sy - pose.y()
     rho2 = dx * dx + dy * dy
     err = wrap_angle(math.atan2(dy, dx) - measured)
     if jacobians is not None:
-        if rho2 <= 0.0:
-            g = np.zeros(2)
-        else:
-            g = np.array([-dy, dx]) / rho2
-        c, s = math.cos(pose.theta()), math.sin(pose.theta())
-        gr = np.array([-(g[0] * c + g[1] * s), -(-g[0] * s + g[1] * c)])
-        jacobians[0] = np.array([[gr[0], gr[1], 0.0]])
-        jacobians[1] = g.reshape(1, 2)
+        gx, gy = (-dy / rho2, dx / rho2) if rho2 > 0.0 else (0.0, 0.0)
+        th = pose.theta()
+        c, s = math.cos(th), math.sin(th)
+        jacobians[0] = np.array([[-(gx * c + gy * s), -(-gx * s + gy * c), 0.0]])
+        jacobians[1] = np.array([[gx, gy]])
     return np.array([err])
 
 
@@ -59,15 +56,16 @@ def odometry_error(pose_a: gtsam.Pose2, pose_b: gtsam.Pose2, displacement: np.nd
 
     Jacobians: ``de/dpose_a = [[-R_a, 0], [0, 0]]``, ``de/dpose_b = [[R_b, 0], [0, 1]]``.
     """
-    ta, tb = pose_a.translation(), pose_b.translation()
-    err = np.array([tb[0] - ta[0] - displacement[0], tb[1] - ta[1] - displacement[1],
+    d0, d1 = displacement[0], displacement[1]
+    err = np.array([pose_b.x() - pose_a.x() - d0, pose_b.y() - pose_a.y() - d1,
                     wrap_angle(pose_b.theta() - heading)])
     if jacobians is not None:
+        ra, rb = pose_a.rotation(), pose_b.rotation()
+        ca, sa, cb, sb = ra.c(), ra.s(), rb.c(), rb.s()     # R = [[c, -s], [s, c]], Rot2.matrix()'s
         ha = np.zeros((3, 3))
-        ha[:2, :2] = -pose_a.rotation().matrix()
+        ha[0, 0], ha[0, 1], ha[1, 0], ha[1, 1] = -ca, sa, -sa, -ca
         hb = np.zeros((3, 3))
-        hb[:2, :2] = pose_b.rotation().matrix()
-        hb[2, 2] = 1.0
+        hb[0, 0], hb[0, 1], hb[1, 0], hb[1, 1], hb[2, 2] = cb, -sb, sb, cb, 1.0
         jacobians[0] = ha
         jacobians[1] = hb
     return err
@@ -124,8 +122,7 @@ def azimuth_factor(pose_key: int, source_key: int, measured: float, sigma: float
     m = float(measured)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
-        keys = this.keys()
-        return azimuth_error(values.atPose2(keys[0]), values.atPoint2(keys[1]), m, jacobians)
+        return azimuth_error(values.atPose2(pose_key), values.atPoint2(source_key), m, jacobians)
 
     return gtsam.CustomFactor(noise, [pose_key, source_key], error)
 
@@ -142,35 +139,47 @@ def odometry_covariance(motion: MotionNoise, displacement: np.ndarray, heading_s
     """3x3 covariance of :func:`odometry_error`: ``blkdiag(Q(a, r), heading_std^2)``."""
     r = float(np.hypot(displacement[0], displacement[1]))
     a = math.atan2(displacement[1], displacement[0])
-    cov = np.zeros((3, 3))
-    cov[:2, :2] = motion.step_covariance(a, r)
-    cov[2, 2] = heading_std**2
+    q11, q12, q22 = motion.step_covariance_terms(math.cos(a), math.sin(a), r)   # MotionNoise.step_covariance
+    return np.array([[q11, q12, 0.0], [q12, q22, 0.0], [0.0, 0.0, heading_std**2]])
+
+
+def floored_odometry_covariance(motion: MotionNoise, displacement: np.ndarray, heading_std: float) -> np.ndarray:
+    """:func:`odometry_covariance` with every std at least ODOMETRY_STD_FLOOR: the
+    covariance of :func:`odometry_factor` (whose (2, 2) block is the archive's walk step).
+
+    A perfect motion model or a sub-micron step still needs a covariance GTSAM can factor
+    next to bearings: at least 1 um and 1 urad standard deviation."""
+    cov = odometry_covariance(motion, displacement, heading_std)
+    floor = ODOMETRY_STD_FLOOR**2
+    for i in range(3):
+        if cov[i, i] < floor:
+            cov[i, i] = floor
     return cov
 
 
 def odometry_factor(key_a: int, key_b: int, displacement, heading: float, motion: MotionNoise,
-                    heading_std: float, min_step: float = 1e-9) -> gtsam.CustomFactor:
+                    heading_std: float, min_step: float = 1e-9, covariance: np.ndarray | None = None
+                    ) -> gtsam.CustomFactor:
     """Motion step ``u_b = u_a + d`` (eq. 11) with covariance from the motion model.
 
     ``displacement``: world-frame (north, east) metres; ``heading``: robot heading after
     the step (rad); ``heading_std``: std of that heading (rad). A step shorter than
     ``min_step`` has no direction and is refused (the motion covariance is singular).
+    ``covariance``: :func:`floored_odometry_covariance` of these arguments, when the
+    caller already has it.
     """
     d = np.asarray(displacement, dtype=float).reshape(2)
+    d0, d1 = d.tolist()
     r = float(np.hypot(d[0], d[1]))
-    if not (np.all(np.isfinite(d)) and math.isfinite(heading)):
+    if not (math.isfinite(d0) and math.isfinite(d1) and math.isfinite(heading)):
         raise InputError(f"odometry step must be finite, got d={d.tolist()}, heading={heading!r}")
     if r < min_step:
         raise InputError(f"zero-length odometry step ({r:.3g} m < {min_step:.3g} m): no motion to add")
-    cov = odometry_covariance(motion, d, heading_std)
-    # a perfect motion model or a sub-micron step still needs a covariance GTSAM can
-    # factor next to bearings: at least 1 um and 1 urad standard deviation
-    cov[np.diag_indices(3)] = np.maximum(np.diag(cov), ODOMETRY_STD_FLOOR**2)
+    cov = floored_odometry_covariance(motion, d, heading_std) if covariance is None else covariance
     noise = gtsam.noiseModel.Gaussian.Covariance(cov)
     h = float(wrap_angle(heading))
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
-        keys = this.keys()
-        return odometry_error(values.atPose2(keys[0]), values.atPose2(keys[1]), d, h, jacobians)
+        return odometry_error(values.atPose2(key_a), values.atPose2(key_b), d, h, jacobians)
 
     return gtsam.CustomFactor(noise, [key_a, key_b], error)

@@ -59,6 +59,11 @@ _TURN = np.array([-1.0, 1.0])    # (d_y, d_x) * _TURN = [-d_y, d_x], exactly
 def azimuth_gradient(source, position):
     """``g = dm/ds = [-d_y, d_x] / rho^2`` with ``d = s - u``; ``dm/du = -g``."""
     d = np.asarray(source, dtype=float) - np.asarray(position, dtype=float)
+    if d.shape == (2,):
+        # one point (the gate's, a bearing at a time): the same operations on Python floats
+        dx, dy = d.tolist()
+        rho2 = dx * dx + dy * dy
+        return np.array([-dy / rho2, dx / rho2])
     return (d[..., ::-1] * _TURN) / (d * d).sum(axis=-1, keepdims=True)
 
 
@@ -134,6 +139,12 @@ class MotionNoise:
         ``Q = G diag(sigma_r^2, sigma_a^2) G^T`` with ``G = [[cos a, -r sin a], [sin a, r cos a]]``,
         ``sigma_r = r * step_rel_std``. Broadcasts over ``heading``; shape ``(..., 2, 2)``.
         """
+        if type(heading) is float and type(step_length) is float:
+            # one step (an odometry step, the gate's steps since its joint): the same
+            # operations on Python floats (math.cos/sin equal numpy's bit for bit, and a
+            # float's ** 2 is numpy's scalar one), without the arrays
+            q11, q12, q22 = self.step_covariance_terms(math.cos(heading), math.sin(heading), step_length)
+            return np.array([[q11, q12], [q12, q22]])
         a = np.asarray(heading, dtype=float)
         r = np.asarray(step_length, dtype=float) * np.ones_like(a)
         q11, q12, q22 = self.step_covariance_terms(np.cos(a), np.sin(a), r)
@@ -211,6 +222,10 @@ class BearingNoise:
 
 def check_point(value, name: str) -> np.ndarray:
     """Return ``value`` as a finite float array of shape (2,), or raise InputError."""
+    if type(value) is np.ndarray and value.shape == (2,) and value.dtype == np.float64:
+        x, y = value.tolist()        # the common case (each odometry step), without the reductions
+        if math.isfinite(x) and math.isfinite(y):
+            return value
     try:
         p = np.asarray(value, dtype=float).reshape(-1)
     except (TypeError, ValueError) as exc:

@@ -287,13 +287,14 @@ class EstimatorBase:
         """
         tr = self._track(vehicle)
         d = check_point(displacement, "displacement")
-        r = float(np.hypot(*d))
+        r = float(np.hypot(d[0], d[1]))
         if r < 1e-9:
             raise InputError(f"zero-length step for vehicle {vehicle}: {r:.3g} m")
         h = math.atan2(d[1], d[0]) if heading is None else check_angle(heading, "heading")
         tr.steps.append(d, h)
-        prev = tr.poses[-1]
-        tr.poses.append(np.r_[prev[:2] + d, h])
+        x, y = tr.poses[-1][:2].tolist()
+        dx, dy = d.tolist()
+        tr.poses.append((x + dx, y + dy, h))
         self._on_odometry(vehicle, tr.last, d, h)
         return tr.last
 
