@@ -309,6 +309,35 @@ def _pose_information(sums: np.ndarray, c) -> tuple[np.ndarray, np.ndarray]:
     return p / d, t / d
 
 
+def _one_pose_sums(a: np.ndarray, wi: np.ndarray, r: np.ndarray) -> list[float]:
+    """:func:`_pose_sums` of rows ``a`` all on one pose, as five Python floats: the same
+    sums in the same order (``np.bincount`` adds row after row from 0.0; a body-frame
+    row's 0.0 in the other group's sums changes none of them, which are never -0.0)."""
+    if len(a) > 32:
+        return _pose_sums(a, wi, r, np.zeros(len(a), dtype=np.int64), 1)[0].tolist()
+    wa = ta = wb = tb = v = 0.0
+    for h, w, ri in zip(a[:, 8].tolist(), wi.tolist(), r.tolist()):
+        if h > 0.0:
+            wb += w
+            tb += w * ri
+        else:
+            wa += w
+            ta += w * ri
+        if h > v:
+            v = h
+    return [wa, ta, wb, tb, v]
+
+
+def _one_pose_information(sums: list[float]) -> tuple[float, float]:
+    """:func:`_pose_information` of one pose's sums on Python floats, with ``c = 0``."""
+    wa, ta, wb, tb, v = sums
+    q = 1.0 / (1.0 + v * wb)
+    p = wa + wb * q
+    t = ta + tb * q
+    d = 1.0 + 0.0 * p
+    return p / d, t / d
+
+
 class _Frame:
     """What one build of the archive factor fixes: the anchor, the linearisation point, the
     keyframes of the bridge, and the normal equations of the rows so far (before the
@@ -537,7 +566,7 @@ def _tangent(theta: float) -> np.ndarray:
     """(4, 4) map from (source, body-frame translation) to (source, world translation)."""
     c, s = math.cos(theta), math.sin(theta)
     m = np.eye(4)
-    m[2:, 2:] = [[c, -s], [s, c]]
+    m[2, 2], m[2, 3], m[3, 2], m[3, 3] = c, -s, s, c
     return m
 
 
@@ -547,7 +576,8 @@ def _square_root(h: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     lam, vec = np.linalg.eigh(0.5 * (h + h.T))
     ok = lam > 1e-12 * max(float(lam[-1]), 1e-300)
     root = np.sqrt(lam[ok])
-    return root[:, None] * vec[:, ok].T, (vec[:, ok].T @ b) / root
+    kept = vec[:, ok]
+    return root[:, None] * kept.T, (kept.T @ b) / root
 
 
 class _Chain:
@@ -568,7 +598,7 @@ class _Chain:
         self.src = np.asarray(src, dtype=float).copy()
         self.ua = np.asarray(ua, dtype=float)[:2].copy()       # the anchor's linearisation point
         self.h, self.b = h, b
-        self.pose = np.zeros(5)                                  # _pose_sums of the anchor pose's rows
+        self.pose = [0.0] * 5                                    # _pose_sums of the anchor pose's rows
         self.built_at = n                                        # rows at the last full build
         self.heading = math.nan                                  # the anchor's heading at the last factor
         self.rho_min = math.inf                                  # least range to a row at linearisation
@@ -579,7 +609,7 @@ class _Chain:
         m = _tangent(fr.ua[2]).T                                # body = R^T world
         ch = cls(fr.anchor, fr.src, fr.ua, m.T @ h @ m, m.T @ b, fr.loss, fr.k, fr.n)
         if len(fr.sums) > fr.anchor:
-            ch.pose = fr.sums[fr.anchor].copy()
+            ch.pose = fr.sums[fr.anchor].tolist()
         ch.rho_min = fr.rho_min
         return ch
 
@@ -599,22 +629,25 @@ class _Chain:
     def fold(self, a: np.ndarray) -> None:
         """Add rows ``a`` on the anchor pose (all of one pose), with its shared heading
         variance (:meth:`_Frame.fold`'s per-pose information)."""
-        dx, dy = self.src[0] - self.ua[0], self.src[1] - self.ua[1]
+        sx, sy = self.src.tolist()
+        ux, uy = self.ua.tolist()
+        dx, dy = sx - ux, sy - uy
         rho2 = max(dx * dx + dy * dy, 1e-300)
         self.rho_min = min(self.rho_min, math.sqrt(rho2))
-        g = np.array([-dy / rho2, dx / rho2])
+        gx, gy = -dy / rho2, dx / rho2
         r = wrap_angle(math.atan2(dy, dx) - a[:, 1])
         sig0 = a[:, 2]
         rho = np.ones(len(r)) if self.loss == "none" else \
             robust_weight(r / np.sqrt(sig0 * sig0 + a[:, 8]), self.loss, self.k)
-        add = _pose_sums(a, rho / (sig0 * sig0), r, np.zeros(len(a), dtype=np.int64), 1)[0]
-        new = self.pose + add
-        new[4] = max(self.pose[4], add[4])
-        w_new, t_new = _pose_information(new, 0.0)    # on the anchor: no position residual
-        w_old, t_old = _pose_information(self.pose, 0.0)
-        j = np.r_[g, -g]
-        self.h = self.h + float(w_new - w_old) * np.outer(j, j)
-        self.b = self.b + float(t_new - t_old) * j
+        add = _one_pose_sums(a, rho / (sig0 * sig0), r)
+        old = self.pose
+        new = [x + y for x, y in zip(old, add)]
+        new[4] = max(old[4], add[4])
+        w_new, t_new = _one_pose_information(new)    # on the anchor: no position residual
+        w_old, t_old = _one_pose_information(old)
+        j = np.array([gx, gy, -gx, -gy])               # [g, -g]
+        self.h = self.h + (w_new - w_old) * (j[:, None] * j)
+        self.b = self.b + (t_new - t_old) * j
         self.pose = new
         self.n += len(a)
 
@@ -632,17 +665,18 @@ class _Chain:
             rs, ru = r[:, :2], r[:, 2:]
             cov = np.eye(len(e)) + ru @ p @ ru.T
             low = np.linalg.cholesky(0.5 * (cov + cov.T))
-            jac = np.linalg.solve(low, np.c_[rs, ru @ gain])
+            jac = np.linalg.solve(low, np.concatenate((rs, ru @ gain), axis=1))
             res = np.linalg.solve(low, e + ru @ off)
             self.h, self.b = jac.T @ jac, jac.T @ res
         self.anchor, self.ua = to, lin.copy()
-        self.pose = np.zeros(5)
+        self.pose = [0.0] * 5
 
     def factor(self, source_key: int, anchor_key: int, heading: float) -> gtsam.LinearContainerFactor:
         """The normal equations as one Gaussian factor on (source, anchor pose), the anchor
         in the Pose2 tangent at (its linearisation point, ``heading``)."""
         self.heading = float(heading)
-        return _emit(self.h, self.b, _tangent(heading), self.src, np.r_[self.ua, heading], source_key, anchor_key)
+        ux, uy = self.ua.tolist()
+        return _emit(self.h, self.b, _tangent(heading), self.src, (ux, uy, self.heading), source_key, anchor_key)
 
 
 def _emit(h_world: np.ndarray, b_world: np.ndarray, m: np.ndarray, src, pose, source_key: int,
@@ -650,14 +684,22 @@ def _emit(h_world: np.ndarray, b_world: np.ndarray, m: np.ndarray, src, pose, so
     """Normal equations on (source, world translation) as a factor in the Pose2 tangent
     (``m``: body -> world of the translation); the anchor's heading column is zero."""
     r4, e = _square_root(m.T @ h_world @ m, m.T @ b_world)
-    r = np.zeros((r4.shape[0], 5))
+    n = r4.shape[0]
+    r = np.zeros((n, 5))
     r[:, :4] = r4
-    jf = gtsam.JacobianFactor(source_key, r[:, :2], anchor_key, r[:, 2:], -e,
-                              gtsam.noiseModel.Unit.Create(r.shape[0]))
+    unit = _UNIT.get(n)
+    if unit is None:
+        unit = _UNIT[n] = gtsam.noiseModel.Unit.Create(n)
+    jf = gtsam.JacobianFactor(source_key, r[:, :2], anchor_key, r[:, 2:], -e, unit)
     lin = gtsam.Values()
     lin.insert(source_key, np.asarray(src, dtype=float))
-    lin.insert(anchor_key, gtsam.Pose2(*pose))
+    x, y, th = (float(c) for c in pose)
+    lin.insert(anchor_key, gtsam.Pose2(x, y, th))
     return gtsam.LinearContainerFactor(jf, lin)
+
+
+#: GTSAM's unit noise models by dimension (immutable, shared by the archive factors)
+_UNIT: dict[int, object] = {}
 
 
 #: a full build (new keyframes, every row relinearised) also when the rows have grown by
@@ -747,8 +789,12 @@ class BearingArchive:
             fr.sums = np.zeros((0, 5))     # per pose index: only the chain's start needed them
             return ch.factor(source_key, anchor_key, float(pose[2]))
         # along the chain: rows pose by pose, each folded when the anchor reaches its pose
-        new = new[np.argsort(new[:, 0], kind="stable")]
-        for part in np.split(new, np.flatnonzero(np.diff(new[:, 0])) + 1) if len(new) else ():
+        if len(new) > 1 and np.any(new[:, 0] != new[0, 0]):
+            new = new[np.argsort(new[:, 0], kind="stable")]
+            parts = np.split(new, np.flatnonzero(np.diff(new[:, 0])) + 1)
+        else:
+            parts = (new,) if len(new) else ()      # the rows of one pose (the usual step)
+        for part in parts:
             p = int(part[0, 0])
             if p > ch.anchor:
                 ch.advance(walk, p, self._estimate(walk, p, ch, poses))
