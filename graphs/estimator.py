@@ -241,6 +241,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         self._gate_covs: dict[int, tuple[int, np.ndarray]] = {}   # vehicle -> (pose index, joint cov)
         self._last_vehicle: int | None = None     # the vehicle of the latest odometry step
         self._source_prior: tuple[np.ndarray, float] | None = None
+        self._noises: dict[float, object] = {}    # sigma -> the bearings' noise model (_bearing_noise)
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
@@ -279,9 +280,19 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         x, y, th = self.tracks[vehicle].poses[index].tolist()
         self._values.insert(b, gtsam.Pose2(x, y, th))
 
+    def _bearing_noise(self, sigma: float):
+        """:func:`bearing_noise` of ``sigma`` with the configured loss, one per sigma (GTSAM's
+        noise models are immutable; the bearings of one sensor share a few sigmas)."""
+        noise = self._noises.get(sigma)
+        if noise is None:
+            if len(self._noises) >= 64:      # a sensor reporting many sigmas: bounded memory
+                self._noises.clear()
+            noise = self._noises[sigma] = bearing_noise(sigma, self.config.robust_loss, self.config.robust_k)
+        return noise
+
     def _bearing_factor(self, rec: BearingRecord):
         key = pose_key(rec.vehicle, rec.pose_index)
-        noise = bearing_noise(rec.sigma, self.config.robust_loss, self.config.robust_k)
+        noise = self._bearing_noise(rec.sigma)
         if rec.frame == "world":
             return azimuth_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma, noise)
         return body_bearing_factor(key, SOURCE_KEY, rec.azimuth, rec.sigma, noise)
@@ -590,10 +601,10 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
                     break
                 if full or k == tr.last or t <= horizon:
                     p = self._smoother.calculateEstimatePose2(key)
-                    tr.poses[k] = np.array([p.x(), p.y(), p.theta()])
+                    tr.poses[k] = (p.x(), p.y(), p.theta())
 
     def _snapshot(self, reason: str, failure: str, ms: float) -> EstimateSnapshot:
-        poses = {v: tuple(float(c) for c in tr.poses[-1]) for v, tr in self.tracks.items()}
+        poses = {v: tuple(tr.poses[-1].tolist()) for v, tr in self.tracks.items()}
         if self._entered and self._source is not None:
             return EstimateSnapshot(self.step, self._source.copy(), self._source_cov.copy(), poses, True, "",
                                     len(self.bearings), ms, failure)

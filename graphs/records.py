@@ -191,15 +191,36 @@ class BearingLog(_RowLog):
 
     #: rows: vehicle, pose index, azimuth (rad), 1.0 if body frame, sigma (rad)
     WIDTH = 5
+    #: a bearing equal (vehicle, pose, azimuth, frame) to one of the last RECENT is a duplicate
+    RECENT = 64
 
     def __init__(self, store=None) -> None:
         super().__init__(store)
         self._own: dict[int, list[int]] = {}    # vehicle -> [first, latest] bearing index
+        # the last RECENT bearings' (vehicle, pose index, azimuth, body?) and how many of
+        # them have each: the duplicate test in O(1), without reading rows back
+        self._recent: collections.deque = collections.deque()
+        self._recent_count: dict[tuple, int] = {}
 
     def append(self, rec: BearingRecord) -> None:
         k = len(self)
-        self._rows.append((rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if rec.frame == "body" else 0.0, rec.sigma))
+        body = rec.frame == "body"
+        self._rows.append((rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if body else 0.0, rec.sigma))
         self._own.setdefault(rec.vehicle, [k, k])[1] = k    # after the row is in (a spill may fail)
+        key = (rec.vehicle, rec.pose_index, rec.azimuth, body)
+        self._recent.append(key)
+        self._recent_count[key] = self._recent_count.get(key, 0) + 1
+        if len(self._recent) > self.RECENT:
+            old = self._recent.popleft()
+            left = self._recent_count[old] - 1
+            if left:
+                self._recent_count[old] = left
+            else:
+                del self._recent_count[old]
+
+    def recent_duplicate(self, vehicle: int, pose_index: int, azimuth: float, body: bool) -> bool:
+        """True if one of the last RECENT bearings has this vehicle, pose, azimuth and frame."""
+        return (vehicle, pose_index, azimuth, body) in self._recent_count
 
     def own(self, vehicle: int) -> tuple[int | None, int | None]:
         """Indices of ``vehicle``'s first and latest bearing, or (None, None); O(1)."""
@@ -317,9 +338,7 @@ class EstimatorBase:
         if not isinstance(k, int) or not 0 <= k <= tr.last:
             raise InputError(f"pose index {pose_index!r} out of range for vehicle {vehicle} (0..{tr.last})")
         rec = BearingRecord(vehicle, k, a, frame, s)
-        recent = self.bearings.rows[-64:]
-        body = 1.0 if frame == "body" else 0.0
-        if np.any((recent[:, 0] == vehicle) & (recent[:, 1] == k) & (recent[:, 2] == a) & (recent[:, 3] == body)):
+        if self.bearings.recent_duplicate(vehicle, k, a, frame == "body"):
             raise InputError(f"duplicate bearing {a:.6f} rad at pose {k} of vehicle {vehicle}")
         self._on_bearing(rec)
         self.bearings.append(rec)
