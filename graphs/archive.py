@@ -39,6 +39,11 @@ import numpy as np
 from robustloc.graphs.factors import floored_odometry_covariance, robust_weight
 from robustloc.graphs.models import wrap_angle
 
+try:      # numpy's LAPACK gufuncs, behind np.linalg's inv, eigh, cholesky and solve
+    from numpy.linalg import _umath_linalg
+except ImportError:     # pragma: no cover (a numpy without the module: its public functions)
+    _umath_linalg = None
+
 #: fewest and most interior keyframes the archive's random-walk bridge is cut at; the
 #: correlation left out is that within one segment (:func:`keyframes`)
 KEYFRAMES = 7
@@ -50,6 +55,50 @@ SEGMENT_COUPLING = 0.05
 #: growth of the append-only arrays when full (amortised O(1) appends; at most a quarter
 #: of the memory is slack, not the half to all of it that doubling leaves)
 GROWTH = 0.25
+
+
+def _singular(err, flag):
+    raise np.linalg.LinAlgError("Singular matrix")
+
+
+def _not_positive_definite(err, flag):
+    raise np.linalg.LinAlgError("Matrix is not positive definite")
+
+
+def _no_convergence(err, flag):
+    raise np.linalg.LinAlgError("Eigenvalues did not converge")
+
+
+# np.linalg.inv, eigh, cholesky and solve of float64 matrices, for the small ones of every
+# step (2 x 2 to 4 x 4): the same LAPACK gufuncs under the same error state, bit for bit,
+# without the public wrappers' type checks and conversions, which cost several times the
+# factorisation itself at these sizes (most of it cold-cache time between GTSAM's work)
+def _inv(a: np.ndarray) -> np.ndarray:
+    if _umath_linalg is None:
+        return np.linalg.inv(a)
+    with np.errstate(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
+        return _umath_linalg.inv(a, signature="d->d")
+
+
+def _eigh(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if _umath_linalg is None:
+        return np.linalg.eigh(a)
+    with np.errstate(call=_no_convergence, invalid="call", over="ignore", divide="ignore", under="ignore"):
+        return _umath_linalg.eigh_lo(a, signature="d->dd")
+
+
+def _cholesky(a: np.ndarray) -> np.ndarray:
+    if _umath_linalg is None:
+        return np.linalg.cholesky(a)
+    with np.errstate(call=_not_positive_definite, invalid="call", over="ignore", divide="ignore", under="ignore"):
+        return _umath_linalg.cholesky_lo(a, signature="d->d")
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    if _umath_linalg is None:
+        return np.linalg.solve(a, b)
+    with np.errstate(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
+        return (_umath_linalg.solve1 if b.ndim == 1 else _umath_linalg.solve)(a, b, signature="dd->d")
 
 
 #: rows a :class:`Rows` with a store keeps in memory: between HOT_ROWS and 2 HOT_ROWS of
@@ -573,7 +622,7 @@ def _tangent(theta: float) -> np.ndarray:
 def _square_root(h: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(R, r) with ``|R d + r|^2 = d^T h d + 2 b^T d + const`` (eigen-decomposition: h may
     be rank deficient; its null directions are dropped)."""
-    lam, vec = np.linalg.eigh(0.5 * (h + h.T))
+    lam, vec = _eigh(0.5 * (h + h.T))
     ok = lam > 1e-12 * max(float(lam[-1]), 1e-300)
     root = np.sqrt(lam[ok])
     kept = vec[:, ok]
@@ -619,7 +668,7 @@ class _Chain:
         if loss != self.loss or k != self.k or source_cov is None:
             return False
         try:
-            info = np.linalg.inv(np.asarray(source_cov, dtype=float))
+            info = _inv(np.asarray(source_cov, dtype=float))
         except np.linalg.LinAlgError:
             return False
         d = np.asarray(source, dtype=float) - self.src
@@ -656,7 +705,7 @@ class _Chain:
         a = self.anchor
         lin = np.asarray(lin, dtype=float)[:2]
         s_a, s_b = walk.covariance(a), walk.covariance(to)
-        gain = s_a @ np.linalg.inv(s_b)
+        gain = s_a @ _inv(s_b)
         p = s_a - gain @ s_a
         p = 0.5 * (p + p.T)
         off = walk.dr[a] + gain @ (lin - walk.dr[to]) - self.ua   # delta u_a at delta u_b = 0
@@ -664,9 +713,9 @@ class _Chain:
         if len(e):
             rs, ru = r[:, :2], r[:, 2:]
             cov = np.eye(len(e)) + ru @ p @ ru.T
-            low = np.linalg.cholesky(0.5 * (cov + cov.T))
-            jac = np.linalg.solve(low, np.concatenate((rs, ru @ gain), axis=1))
-            res = np.linalg.solve(low, e + ru @ off)
+            low = _cholesky(0.5 * (cov + cov.T))
+            jac = _solve(low, np.concatenate((rs, ru @ gain), axis=1))
+            res = _solve(low, e + ru @ off)
             self.h, self.b = jac.T @ jac, jac.T @ res
         self.anchor, self.ua = to, lin.copy()
         self.pose = [0.0] * 5
