@@ -295,8 +295,13 @@ class RandomWalk:
         self.cum = Rows((np.eye(2) * start_position_std**2).reshape(4), store)
 
     def add_step(self, d, q) -> None:
-        self.dr.append(self.dr[-1] + np.asarray(d, dtype=float))
-        self.cum.append(self.cum[-1] + np.asarray(q, dtype=float).reshape(4))
+        """One step: displacement ``d`` (2,) and its covariance ``q`` (2, 2), world frame."""
+        x, y = self.dr[-1].tolist()
+        dx, dy = np.asarray(d, dtype=float).tolist()
+        self.dr.append((x + dx, y + dy))
+        s00, s01, s10, s11 = self.cum[-1].tolist()
+        (q00, q01), (q10, q11) = np.asarray(q, dtype=float).tolist()
+        self.cum.append((s00 + q00, s01 + q01, s10 + q10, s11 + q11))
 
     def covariance(self, index: int) -> np.ndarray:
         return self.cum[index].reshape(2, 2).copy()

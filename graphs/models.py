@@ -9,6 +9,7 @@ evaluate all candidate headings in one expression.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -116,11 +117,12 @@ class MotionNoise:
             if not (math.isfinite(v) and v >= 0.0):
                 raise InputError(f"MotionNoise.{name} must be finite and >= 0, got {v!r}")
 
-    @property
+    # computed once (read by every step covariance); the instance stays immutable
+    @functools.cached_property
     def step_rel_std(self) -> float:
         return uniform_std(self.step_rel_bound)
 
-    @property
+    @functools.cached_property
     def heading_std(self) -> float:
         return uniform_std(self.heading_bound)
 

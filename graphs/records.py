@@ -11,6 +11,7 @@ build on.
 from __future__ import annotations
 
 import collections
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -101,7 +102,7 @@ class EstimatorConfig:
         if not (math.isfinite(self.min_spread) and 0 <= self.min_spread < math.pi):
             raise InputError(f"EstimatorConfig.min_spread must be in [0, pi), got {self.min_spread!r}")
 
-    @property
+    @functools.cached_property      # once (read by every odometry step); the config stays immutable
     def odometry_heading_std(self) -> float:
         return self.heading_std if self.heading_std is not None else max(self.motion.heading_std, 1e-6)
 
