@@ -8,8 +8,8 @@ import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDerivative22
 
 from robustloc.errors import InputError
-from robustloc.graphs.factors import (azimuth_error, azimuth_factor, body_bearing_factor, odometry_error,
-                                      odometry_factor)
+from robustloc.graphs.factors import (ODOMETRY_STD_FLOOR, azimuth_error, azimuth_factor, body_bearing_factor,
+                                      floored_odometry_covariance, odometry_error, odometry_factor)
 from robustloc.graphs.models import MotionNoise, azimuth, body_bearing
 
 rng = np.random.default_rng(11)
@@ -82,3 +82,38 @@ def test_odometry_factor_refuses_zero_and_nonfinite_steps():
         odometry_factor(1, 2, [0.0, 0.0], 0.0, mn, 1e-3)
     with pytest.raises(InputError):
         odometry_factor(1, 2, [float("nan"), 0.0], 0.0, mn, 1e-3)
+
+
+@pytest.mark.parametrize("trial", range(25))
+def test_jacobians_equal_the_matrix_forms_bit_for_bit(trial):
+    """The callbacks' closed-form Jacobians are the matrix expressions they replace, to
+    the bit: ``-R_a``, ``R_b`` from Rot2.matrix() and ``[-g R, 0]`` from numpy arrays."""
+    a, b = random_pose(), random_pose()
+    d, h = rng.uniform(-1, 1, 2), rng.uniform(-3, 3)
+    jac = [None, None]
+    err = odometry_error(a, b, d, h, jac)
+    ha, hb = np.zeros((3, 3)), np.eye(3)
+    ha[:2, :2] = -a.rotation().matrix()
+    hb[:2, :2] = b.rotation().matrix()
+    assert np.array_equal(jac[0], ha) and np.array_equal(jac[1], hb)
+    t_a, t_b = a.translation(), b.translation()
+    assert np.array_equal(err[:2], t_b - t_a - d)
+    src, m = rng.uniform(-3, 3, 2), rng.uniform(-math.pi, math.pi)
+    azimuth_error(a, src, m, jac)
+    dd = src - a.translation()
+    g = np.array([-dd[1], dd[0]]) / (dd[0] * dd[0] + dd[1] * dd[1])
+    c, s = math.cos(a.theta()), math.sin(a.theta())
+    assert np.array_equal(jac[0], np.array([[-(g[0] * c + g[1] * s), -(-g[0] * s + g[1] * c), 0.0]]))
+    assert np.array_equal(jac[1], g.reshape(1, 2))
+
+
+def test_floored_odometry_covariance_is_the_factors_and_floors_each_std():
+    mn = MotionNoise(0.01, math.radians(0.1))
+    d = np.array([0.006, -0.008])
+    cov = floored_odometry_covariance(mn, d, 1e-3)
+    q = mn.step_covariance(math.atan2(d[1], d[0]), float(np.hypot(d[0], d[1])))
+    assert np.array_equal(cov[:2, :2], q) and cov[2, 2] == 1e-3**2
+    f = odometry_factor(1, 2, d, -0.9, mn, 1e-3)
+    assert np.allclose(np.linalg.inv(f.noiseModel().R().T @ f.noiseModel().R()), cov, rtol=1e-9, atol=0)
+    tiny = floored_odometry_covariance(MotionNoise(0.0, 0.0), d, 1e-9)
+    assert np.array_equal(np.diag(tiny), np.full(3, ODOMETRY_STD_FLOOR**2))

@@ -96,3 +96,34 @@ def test_wrap_angle_scalar_path_equals_the_array_path_bit_for_bit():
     scalar = np.array([M.wrap_angle(float(x)) for x in a])
     assert np.array_equal(arr.view(np.int64), scalar.view(np.int64))
     assert arr.min() > -math.pi and arr.max() <= math.pi
+
+
+def _same_bits(a, b) -> bool:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return a.shape == b.shape and np.array_equal(a.view(np.int64), b.view(np.int64))
+
+
+def test_one_step_paths_equal_the_array_paths_bit_for_bit():
+    """The Python-float paths of one step (an odometry step, the gate's one point) give the
+    bits of the array paths on the same step: step_covariance of a float heading and
+    length against the same call on 0-d arrays (a float's ``** 2`` is numpy's scalar
+    power, as there; a batch squares, which differs in the last bit now and then), and
+    azimuth_gradient of one point against the broadcast over many."""
+    rng = np.random.default_rng(5)
+    mn = M.MotionNoise(0.01, math.radians(0.1))
+    heads = np.r_[rng.uniform(-math.pi, math.pi, 3000), 0.0, math.pi, -math.pi / 2]
+    lengths = np.r_[rng.uniform(1e-6, 2.0, 3000), 0.01, 1.0, 1e-9]
+    arrays = np.array([mn.step_covariance(np.asarray(a), np.asarray(r)) for a, r in zip(heads, lengths)])
+    one = np.array([mn.step_covariance(float(a), float(r)) for a, r in zip(heads, lengths)])
+    assert _same_bits(arrays, one)
+    assert np.allclose(mn.step_covariance(heads, lengths), one, rtol=1e-15, atol=0)
+    src, pts = rng.uniform(-5, 5, 2), rng.uniform(-5, 5, (3000, 2))
+    assert _same_bits(M.azimuth_gradient(src, pts), np.array([M.azimuth_gradient(src, p) for p in pts]))
+
+
+def test_check_point_fast_path_is_the_checked_array():
+    p = np.array([0.5, -2.0])
+    assert M.check_point(p, "p") is p or np.shares_memory(M.check_point(p, "p"), p)
+    for bad in (np.array([np.inf, 0.0]), np.array([0.0, np.nan])):
+        with pytest.raises(InputError, match="finite"):
+            M.check_point(bad, "p")
