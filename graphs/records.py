@@ -434,7 +434,10 @@ class EstimatorBase:
     def _poses_at(self, start: int, stop: int) -> np.ndarray:
         """Latest pose estimates (stop - start, 3) of bearings start..stop-1 (vectorised)."""
         rows = self.bearings.rows[start:stop]
-        veh, idx = rows[:, 0].astype(int), rows[:, 1].astype(int)
+        idx = rows[:, 1].astype(int)
+        if len(self.tracks) == 1:       # every bearing is of the one vehicle (none is ever removed)
+            return next(iter(self.tracks.values())).poses[idx]
+        veh = rows[:, 0].astype(int)
         out = np.empty((len(rows), 3))
         for v, tr in self.tracks.items():
             mask = veh == v
