@@ -96,6 +96,8 @@ def robust_loss(z, loss: str = "none", k: float = 3.0) -> np.ndarray:
     if loss == "none":
         return 0.5 * z * z
     if loss == "huber":
+        if z.ndim and z.size and z.max() <= k:       # every residual inside the quadratic part
+            return 0.5 * z * z
         return np.where(z <= k, 0.5 * z * z, k * z - 0.5 * k * k)
     if loss == "cauchy":
         return 0.5 * k * k * np.log1p((z / k) ** 2)
@@ -108,6 +110,8 @@ def robust_weight(z, loss: str = "none", k: float = 3.0) -> np.ndarray:
     if loss == "none":
         return np.ones_like(z)
     if loss == "huber":
+        if z.ndim and z.size and z.max() <= k:
+            return np.ones_like(z)
         return np.where(z <= k, 1.0, k / np.maximum(z, 1e-300))
     if loss == "cauchy":
         return 1.0 / (1.0 + (z / k) ** 2)

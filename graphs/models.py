@@ -30,6 +30,8 @@ def wrap_angle(angle):
             return angle
         return math.pi - (math.pi - angle) % (2.0 * math.pi)
     a = np.asarray(angle, dtype=float)
+    if a.ndim and a.size and a.min() > -np.pi and a.max() <= np.pi:
+        return a.copy(order="K")      # all inside (the usual residuals): np.where's copy, in two reductions
     w = np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
     return float(w) if w.ndim == 0 else w
 

@@ -117,3 +117,18 @@ def test_floored_odometry_covariance_is_the_factors_and_floors_each_std():
     assert np.allclose(np.linalg.inv(f.noiseModel().R().T @ f.noiseModel().R()), cov, rtol=1e-9, atol=0)
     tiny = floored_odometry_covariance(MotionNoise(0.0, 0.0), d, 1e-9)
     assert np.array_equal(np.diag(tiny), np.full(3, ODOMETRY_STD_FLOOR**2))
+
+
+@pytest.mark.parametrize("loss", ["none", "huber", "cauchy"])
+def test_robust_loss_and_weight_inside_path_equal_the_general_one(loss):
+    from robustloc.graphs.factors import robust_loss, robust_weight
+    z_in = rng.normal(0.0, 1.0, 2000).clip(-2.9, 2.9)
+    z_mixed = np.r_[z_in, 3.0, -7.5]
+    for z in (z_in, z_mixed):
+        a = np.abs(z)
+        ref_loss = {"none": 0.5 * a * a, "huber": np.where(a <= 3.0, 0.5 * a * a, 3.0 * a - 4.5),
+                    "cauchy": 4.5 * np.log1p((a / 3.0) ** 2)}[loss]
+        ref_w = {"none": np.ones_like(a), "huber": np.where(a <= 3.0, 1.0, 3.0 / np.maximum(a, 1e-300)),
+                 "cauchy": 1.0 / (1.0 + (a / 3.0) ** 2)}[loss]
+        assert np.array_equal(robust_loss(z, loss, 3.0), ref_loss)
+        assert np.array_equal(robust_weight(z, loss, 3.0), ref_w)

@@ -127,3 +127,14 @@ def test_check_point_fast_path_is_the_checked_array():
     for bad in (np.array([np.inf, 0.0]), np.array([0.0, np.nan])):
         with pytest.raises(InputError, match="finite"):
             M.check_point(bad, "p")
+
+
+def test_wrap_angle_all_inside_path_is_a_copy_with_the_same_bits():
+    rng = np.random.default_rng(2)
+    inside = rng.uniform(-math.pi + 1e-12, math.pi, 5000)
+    mixed = np.r_[inside, -math.pi, 4.0]
+    for a in (inside, mixed, inside.reshape(50, 100).T, np.r_[math.pi, 0.0, -0.0]):
+        w = M.wrap_angle(a)
+        ref = np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
+        assert _same_bits(w, ref) and w.flags.f_contiguous == ref.flags.f_contiguous
+        assert not np.shares_memory(w, a)
