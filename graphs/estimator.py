@@ -470,7 +470,8 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         for key in latest:
             if key in self._pose_tick:
                 stamps[key] = self._tick
-        values = gtsam.Values(self._values)
+        # GTSAM reads the values (const): a copy only when the source is inserted beside them
+        values = gtsam.Values(self._values) if entering else self._values
         for f, tag in self._pending:
             if f is not None:
                 graph.add(f)

@@ -385,7 +385,7 @@ class EstimatorBase:
         rows = self.bearings.rows[start:n]
         az, body = rows[:, 2], rows[:, 3] > 0
         poses = self._poses_at(start, n)
-        w = np.where(body, az + poses[:, 2], az)
+        w = np.where(body, az + poses[:, 2], az) if body.any() else az
         m = (np.pi - np.mod(np.pi - w, 2.0 * np.pi))[:, None]
         have = len(pos) - start
         if have:
