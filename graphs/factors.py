@@ -37,7 +37,7 @@ def azimuth_error(pose: gtsam.Pose2, source: np.ndarray, measured: float, jacobi
     Jacobians (Pose2 tangent = body-frame [dx, dy, dtheta]): ``de/dpose = [-g R, 0]``,
     ``de/ds = g`` with ``g = [-d_y, d_x] / rho^2``.
     """
-    sx, sy = source.tolist()
+    sx, sy = np.asarray(source, dtype=float).tolist()
     dx, dy = sx - pose.x(), sy - pose.y()
     rho2 = dx * dx + dy * dy
     err = wrap_angle(math.atan2(dy, dx) - measured)
