@@ -9,6 +9,7 @@ evaluate all candidate headings in one expression.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -29,6 +30,8 @@ def wrap_angle(angle):
             return angle
         return math.pi - (math.pi - angle) % (2.0 * math.pi)
     a = np.asarray(angle, dtype=float)
+    if a.ndim and a.size and a.min() > -np.pi and a.max() <= np.pi:
+        return a.copy(order="K")      # all inside (the usual residuals): np.where's copy, in two reductions
     w = np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
     return float(w) if w.ndim == 0 else w
 
@@ -59,6 +62,11 @@ _TURN = np.array([-1.0, 1.0])    # (d_y, d_x) * _TURN = [-d_y, d_x], exactly
 def azimuth_gradient(source, position):
     """``g = dm/ds = [-d_y, d_x] / rho^2`` with ``d = s - u``; ``dm/du = -g``."""
     d = np.asarray(source, dtype=float) - np.asarray(position, dtype=float)
+    if d.shape == (2,):
+        # one point (the gate's, a bearing at a time): the same operations on Python floats
+        dx, dy = d.tolist()
+        rho2 = dx * dx + dy * dy
+        return np.array([-dy / rho2, dx / rho2])
     return (d[..., ::-1] * _TURN) / (d * d).sum(axis=-1, keepdims=True)
 
 
@@ -111,11 +119,12 @@ class MotionNoise:
             if not (math.isfinite(v) and v >= 0.0):
                 raise InputError(f"MotionNoise.{name} must be finite and >= 0, got {v!r}")
 
-    @property
+    # computed once (read by every step covariance); the instance stays immutable
+    @functools.cached_property
     def step_rel_std(self) -> float:
         return uniform_std(self.step_rel_bound)
 
-    @property
+    @functools.cached_property
     def heading_std(self) -> float:
         return uniform_std(self.heading_bound)
 
@@ -134,6 +143,12 @@ class MotionNoise:
         ``Q = G diag(sigma_r^2, sigma_a^2) G^T`` with ``G = [[cos a, -r sin a], [sin a, r cos a]]``,
         ``sigma_r = r * step_rel_std``. Broadcasts over ``heading``; shape ``(..., 2, 2)``.
         """
+        if type(heading) is float and type(step_length) is float:
+            # one step (an odometry step, the gate's steps since its joint): the same
+            # operations on Python floats (math.cos/sin equal numpy's bit for bit, and a
+            # float's ** 2 is numpy's scalar one), without the arrays
+            q11, q12, q22 = self.step_covariance_terms(math.cos(heading), math.sin(heading), step_length)
+            return np.array([[q11, q12], [q12, q22]])
         a = np.asarray(heading, dtype=float)
         r = np.asarray(step_length, dtype=float) * np.ones_like(a)
         q11, q12, q22 = self.step_covariance_terms(np.cos(a), np.sin(a), r)
@@ -211,6 +226,10 @@ class BearingNoise:
 
 def check_point(value, name: str) -> np.ndarray:
     """Return ``value`` as a finite float array of shape (2,), or raise InputError."""
+    if type(value) is np.ndarray and value.shape == (2,) and value.dtype == np.float64:
+        x, y = value.tolist()        # the common case (each odometry step), without the reductions
+        if math.isfinite(x) and math.isfinite(y):
+            return value
     try:
         p = np.asarray(value, dtype=float).reshape(-1)
     except (TypeError, ValueError) as exc:

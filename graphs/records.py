@@ -11,6 +11,7 @@ build on.
 from __future__ import annotations
 
 import collections
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -103,7 +104,7 @@ class EstimatorConfig:
         if not (math.isfinite(self.min_spread) and 0 <= self.min_spread < math.pi):
             raise InputError(f"EstimatorConfig.min_spread must be in [0, pi), got {self.min_spread!r}")
 
-    @property
+    @functools.cached_property      # once (read by every odometry step); the config stays immutable
     def odometry_heading_std(self) -> float:
         return self.heading_std if self.heading_std is not None else max(self.motion.heading_std, 1e-6)
 
@@ -199,15 +200,36 @@ class BearingLog(_RowLog):
 
     #: rows: vehicle, pose index, azimuth (rad), 1.0 if body frame, sigma (rad)
     WIDTH = 5
+    #: a bearing equal (vehicle, pose, azimuth, frame) to one of the last RECENT is a duplicate
+    RECENT = 64
 
     def __init__(self, store=None) -> None:
         super().__init__(store)
         self._own: dict[int, list[int]] = {}    # vehicle -> [first, latest] bearing index
+        # the last RECENT bearings' (vehicle, pose index, azimuth, body?) and how many of
+        # them have each: the duplicate test in O(1), without reading rows back
+        self._recent: collections.deque = collections.deque()
+        self._recent_count: dict[tuple, int] = {}
 
     def append(self, rec: BearingRecord) -> None:
         k = len(self)
-        self._rows.append((rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if rec.frame == "body" else 0.0, rec.sigma))
+        body = rec.frame == "body"
+        self._rows.append((rec.vehicle, rec.pose_index, rec.azimuth, 1.0 if body else 0.0, rec.sigma))
         self._own.setdefault(rec.vehicle, [k, k])[1] = k    # after the row is in (a spill may fail)
+        key = (rec.vehicle, rec.pose_index, rec.azimuth, body)
+        self._recent.append(key)
+        self._recent_count[key] = self._recent_count.get(key, 0) + 1
+        if len(self._recent) > self.RECENT:
+            old = self._recent.popleft()
+            left = self._recent_count[old] - 1
+            if left:
+                self._recent_count[old] = left
+            else:
+                del self._recent_count[old]
+
+    def recent_duplicate(self, vehicle: int, pose_index: int, azimuth: float, body: bool) -> bool:
+        """True if one of the last RECENT bearings has this vehicle, pose, azimuth and frame."""
+        return (vehicle, pose_index, azimuth, body) in self._recent_count
 
     def own(self, vehicle: int) -> tuple[int | None, int | None]:
         """Indices of ``vehicle``'s first and latest bearing, or (None, None); O(1)."""
@@ -295,13 +317,14 @@ class EstimatorBase:
         """
         tr = self._track(vehicle)
         d = check_point(displacement, "displacement")
-        r = float(np.hypot(*d))
+        r = float(np.hypot(d[0], d[1]))
         if r < 1e-9:
             raise InputError(f"zero-length step for vehicle {vehicle}: {r:.3g} m")
         h = math.atan2(d[1], d[0]) if heading is None else check_angle(heading, "heading")
         tr.steps.append(d, h)
-        prev = tr.poses[-1]
-        tr.poses.append(np.r_[prev[:2] + d, h])
+        x, y = tr.poses[-1][:2].tolist()
+        dx, dy = d.tolist()
+        tr.poses.append((x + dx, y + dy, h))
         self._on_odometry(vehicle, tr.last, d, h)
         return tr.last
 
@@ -324,9 +347,7 @@ class EstimatorBase:
         if not isinstance(k, int) or not 0 <= k <= tr.last:
             raise InputError(f"pose index {pose_index!r} out of range for vehicle {vehicle} (0..{tr.last})")
         rec = BearingRecord(vehicle, k, a, frame, s)
-        recent = self.bearings.rows[-64:]
-        body = 1.0 if frame == "body" else 0.0
-        if np.any((recent[:, 0] == vehicle) & (recent[:, 1] == k) & (recent[:, 2] == a) & (recent[:, 3] == body)):
+        if self.bearings.recent_duplicate(vehicle, k, a, frame == "body"):
             raise InputError(f"duplicate bearing {a:.6f} rad at pose {k} of vehicle {vehicle}")
         self._on_bearing(rec)
         self.bearings.append(rec)
@@ -372,7 +393,7 @@ class EstimatorBase:
         rows = self.bearings.rows[start:n]
         az, body = rows[:, 2], rows[:, 3] > 0
         poses = self._poses_at(start, n)
-        w = np.where(body, az + poses[:, 2], az)
+        w = np.where(body, az + poses[:, 2], az) if body.any() else az
         m = (np.pi - np.mod(np.pi - w, 2.0 * np.pi))[:, None]
         have = len(pos) - start
         if have:
@@ -421,7 +442,10 @@ class EstimatorBase:
     def _poses_at(self, start: int, stop: int) -> np.ndarray:
         """Latest pose estimates (stop - start, 3) of bearings start..stop-1 (vectorised)."""
         rows = self.bearings.rows[start:stop]
-        veh, idx = rows[:, 0].astype(int), rows[:, 1].astype(int)
+        idx = rows[:, 1].astype(int)
+        if len(self.tracks) == 1:       # every bearing is of the one vehicle (none is ever removed)
+            return next(iter(self.tracks.values())).poses[idx]
+        veh = rows[:, 0].astype(int)
         out = np.empty((len(rows), 3))
         for v, tr in self.tracks.items():
             mask = veh == v
