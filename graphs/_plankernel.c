@@ -310,6 +310,386 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------------------------------------
+ * The source-only solve (graphs/batch.py): chi^2 of the bearings at many sources (chi2), and
+ * the damped robust Gauss-Newton of one source (refine), operation for operation and in the
+ * order of batch.py's numpy path, so the same values bit for bit.
+ *
+ * Azimuths come from numpy's own arctan2, and the Cauchy loss's logarithm from numpy's own
+ * log1p, called from here on arrays this code fills: on AVX-512 numpy evaluates both with
+ * SVML, which differs from libm's in a few per cent of inputs, so no libm transcendental
+ * enters. Sums are numpy's pairwise summation (np_sum below; batch.py checks it against
+ * np.sum before it uses this code) and angles wrap as models.wrap_angle, with numpy's
+ * floor-modulo.
+ *
+ * loss: 0 none, 1 huber, 2 cauchy (factors.robust_loss and robust_weight with their k).
+ * u (K, 2), m (K,), sigma (K,): float64, C order.
+ * ------------------------------------------------------------------------------------------- */
+
+static PyObject *np_arctan2, *np_log1p, *np_empty;   /* numpy's, bound on first use */
+
+static int bind_numpy(void) {
+    if (np_empty) return 0;
+    PyObject *np = PyImport_ImportModule("numpy");
+    if (!np) return -1;
+    PyObject *a = PyObject_GetAttrString(np, "arctan2"), *l = PyObject_GetAttrString(np, "log1p"),
+             *e = PyObject_GetAttrString(np, "empty");
+    Py_DECREF(np);
+    if (!a || !l || !e) {
+        Py_XDECREF(a); Py_XDECREF(l); Py_XDECREF(e);
+        return -1;
+    }
+    np_arctan2 = a;
+    np_log1p = l;
+    np_empty = e;
+    return 0;
+}
+
+/* numpy's pairwise summation (DOUBLE_pairwise_sum: eight accumulators over blocks of at
+ * most 128 elements, halves of multiples of 8 above) after the 0.0 its add reduction starts
+ * from: np.sum of a contiguous float64 row, bit for bit */
+#define PW_BLOCKSIZE 128
+static double pairwise(const double *a, Py_ssize_t n) {
+    if (n < 8) {
+        double res = 0.0;
+        for (Py_ssize_t i = 0; i < n; i++) res += a[i];
+        return res;
+    }
+    if (n <= PW_BLOCKSIZE) {
+        double r[8], res;
+        Py_ssize_t i;
+        for (int j = 0; j < 8; j++) r[j] = a[j];
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int j = 0; j < 8; j++) r[j] += a[i + j];
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++) res += a[i];
+        return res;
+    }
+    Py_ssize_t n2 = n / 2;
+    n2 -= n2 % 8;
+    return pairwise(a, n2) + pairwise(a + n2, n - n2);
+}
+
+static double np_sum(const double *a, Py_ssize_t n) { return 0.0 + pairwise(a, n); }
+
+/* models.wrap_angle's array path: inside (-pi, pi] unchanged, else pi - mod(pi - a, 2 pi)
+ * with numpy's floor-modulo (npy_divmod: fmod, plus the divisor when the signs differ, +0
+ * for a zero remainder) */
+static const double PI = 3.141592653589793;
+static double wrap(double a) {
+    if (a > -PI && a <= PI) return a;
+    const double b = 2.0 * PI;
+    double mod = fmod(PI - a, b);
+    if (mod) {
+        if ((b < 0) != (mod < 0)) mod += b;
+    } else {
+        mod = copysign(0.0, b);
+    }
+    return PI - mod;
+}
+
+/* a float64 numpy array of n elements and its buffer */
+typedef struct {
+    PyObject *obj;
+    Py_buffer view;
+    double *p;
+} Arr;
+
+static int arr_new(Arr *a, Py_ssize_t n) {
+    a->obj = PyObject_CallFunction(np_empty, "n", n);
+    if (!a->obj) return -1;
+    if (PyObject_GetBuffer(a->obj, &a->view, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) < 0) {
+        Py_CLEAR(a->obj);
+        return -1;
+    }
+    a->p = a->view.buf;
+    return 0;
+}
+
+static void arr_free(Arr *a) {
+    if (a->obj) {
+        PyBuffer_Release(&a->view);
+        Py_CLEAR(a->obj);
+    }
+}
+
+/* numpy evaluates f(x, y) or f(x) into out */
+static int call_ufunc(PyObject *f, Arr *x, Arr *y, Arr *out) {
+    PyObject *r = y ? PyObject_CallFunctionObjArgs(f, x->obj, y->obj, out->obj, NULL)
+                    : PyObject_CallFunctionObjArgs(f, x->obj, out->obj, NULL);
+    if (!r) return -1;
+    Py_DECREF(r);
+    return 0;
+}
+
+/* one evaluation of `rows` sources against n bearings: d = s - u (dx, dy), its azimuths,
+ * for Cauchy q = (|z| / k)^2 and log1p(q) (numpy arrays, rows x n); z and the loss terms
+ * of one row (n) */
+typedef struct {
+    Arr dx, dy, az, q, lq;
+    double *z, *rho;
+} Work;
+
+static void work_free(Work *w) {
+    arr_free(&w->dx); arr_free(&w->dy); arr_free(&w->az); arr_free(&w->q); arr_free(&w->lq);
+    PyMem_Free(w->z);
+    PyMem_Free(w->rho);
+    memset(w, 0, sizeof *w);
+}
+
+static int work_new(Work *w, Py_ssize_t rows, Py_ssize_t n, int loss) {
+    memset(w, 0, sizeof *w);
+    const Py_ssize_t total = rows * n;
+    if (arr_new(&w->dx, total) < 0 || arr_new(&w->dy, total) < 0 || arr_new(&w->az, total) < 0
+        || (loss == 2 && (arr_new(&w->q, total) < 0 || arr_new(&w->lq, total) < 0)))
+        goto fail;
+    w->z = PyMem_Malloc((size_t)(n > 0 ? n : 1) * sizeof(double));
+    w->rho = PyMem_Malloc((size_t)(n > 0 ? n : 1) * sizeof(double));
+    if (!w->z || !w->rho) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    return 0;
+fail:
+    work_free(w);
+    return -1;
+}
+
+typedef struct {
+    const double *u, *m, *sig;
+    Py_ssize_t n;
+    int loss;
+    double k;
+} Bearings;
+
+static void fill_d(const Bearings *b, Work *w, Py_ssize_t row, double sx, double sy) {
+    double *dx = w->dx.p + row * b->n, *dy = w->dy.p + row * b->n;
+    for (Py_ssize_t i = 0; i < b->n; i++) {
+        dx[i] = sx - b->u[2 * i];
+        dy[i] = sy - b->u[2 * i + 1];
+    }
+}
+
+/* batch._source_chi2 of the `rows` sources whose d is filled: arctan2 by numpy, then
+ * z = wrap(az - m) / sigma and 2 sum rho(z) per row into out; w->z holds the last row's z */
+static int chi2_rows(const Bearings *b, Work *w, Py_ssize_t rows, double *out) {
+    const Py_ssize_t n = b->n;
+    const double k = b->k, half_kk = 0.5 * k * k;
+    if (call_ufunc(np_arctan2, &w->dy, &w->dx, &w->az) < 0) return -1;
+    for (Py_ssize_t r = 0; r < rows; r++) {
+        const double *az = w->az.p + r * n;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            const double z = wrap(az[i] - b->m[i]) / b->sig[i], a = fabs(z);
+            w->z[i] = z;
+            if (b->loss == 0) {
+                w->rho[i] = 0.5 * a * a;
+            } else if (b->loss == 1) {
+                w->rho[i] = a <= k ? 0.5 * a * a : k * a - half_kk;
+            } else {
+                const double q = a / k;
+                w->q.p[r * n + i] = q * q;
+            }
+        }
+        if (b->loss != 2) out[r] = 2.0 * np_sum(w->rho, n);
+    }
+    if (b->loss == 2) {
+        if (call_ufunc(np_log1p, &w->q, NULL, &w->lq) < 0) return -1;
+        for (Py_ssize_t r = 0; r < rows; r++) {
+            const double *lq = w->lq.p + r * n;
+            for (Py_ssize_t i = 0; i < n; i++) w->rho[i] = half_kk * lq[i];
+            out[r] = 2.0 * np_sum(w->rho, n);
+        }
+    }
+    return 0;
+}
+
+/* factors.robust_weight of |z| = a */
+static double weight(int loss, double k, double a) {
+    if (loss == 0) return 1.0;
+    if (loss == 1) return a <= k ? 1.0 : k / (a < 1e-300 ? 1e-300 : a);
+    const double q = a / k;
+    return 1.0 / (1.0 + q * q);
+}
+
+/* the bearings' buffers and checks shared by chi2 and refine */
+static int get_bearings(PyObject *const *args, Py_buffer v[3], Bearings *b) {
+    int got = 0;
+    for (; got < 3; got++)
+        if (get(args[got], &v[got], 0, "array") < 0) break;
+    if (got == 3) {
+        b->n = v[1].len / 8;
+        if (v[0].len == 16 * b->n && v[2].len == v[1].len) {
+            b->u = v[0].buf;
+            b->m = v[1].buf;
+            b->sig = v[2].buf;
+            return 0;
+        }
+        PyErr_SetString(PyExc_ValueError, "u must be (K, 2), m and sigma (K,)");
+    }
+    for (int a = 0; a < got; a++) PyBuffer_Release(&v[a]);
+    return -1;
+}
+
+static int get_loss(PyObject *loss, PyObject *k, Bearings *b) {
+    b->loss = (int)PyLong_AsLong(loss);
+    b->k = PyFloat_AsDouble(k);
+    if (PyErr_Occurred()) return -1;
+    if (b->loss < 0 || b->loss > 2) {
+        PyErr_SetString(PyExc_ValueError, "loss must be 0 (none), 1 (huber) or 2 (cauchy)");
+        return -1;
+    }
+    return 0;
+}
+
+/* chi2(points, u, m, sigma, loss, k, out, block): batch.source_chi2 at the N sources
+ * points (N, 2) into out (N,), evaluated `block` // K sources at a time (as the numpy path
+ * bounds its temporaries) */
+static PyObject *chi2(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "chi2(points, u, m, sigma, loss, k, out, block)");
+        return NULL;
+    }
+    Bearings b;
+    const Py_ssize_t block = PyLong_AsSsize_t(args[7]);
+    if ((block == -1 && PyErr_Occurred()) || get_loss(args[4], args[5], &b) < 0 || bind_numpy() < 0) return NULL;
+    Py_buffer v[3], vp, vo;
+    if (get_bearings(args + 1, v, &b) < 0) return NULL;
+    PyObject *result = NULL;
+    if (get(args[0], &vp, 0, "points") < 0) goto release_b;
+    if (get(args[6], &vo, 1, "out") < 0) goto release_p;
+    const Py_ssize_t np_ = vo.len / 8, n = b.n;
+    if (vp.len != 16 * np_) {
+        PyErr_SetString(PyExc_ValueError, "points must be (N, 2) and out (N,)");
+        goto release_o;
+    }
+    Py_ssize_t per = block / (n > 1 ? n : 1);
+    if (per < 1) per = 1;
+    const double *pts = vp.buf;
+    double *out = vo.buf;
+    Work w;
+    memset(&w, 0, sizeof w);
+    Py_ssize_t have = 0;
+    for (Py_ssize_t i0 = 0; i0 < np_; i0 += per) {
+        const Py_ssize_t rows = np_ - i0 < per ? np_ - i0 : per;
+        if (rows != have) {
+            work_free(&w);
+            if (work_new(&w, rows, n, b.loss) < 0) goto release_o;
+            have = rows;
+        }
+        for (Py_ssize_t r = 0; r < rows; r++) fill_d(&b, &w, r, pts[2 * (i0 + r)], pts[2 * (i0 + r) + 1]);
+        if (chi2_rows(&b, &w, rows, out + i0) < 0) {
+            work_free(&w);
+            goto release_o;
+        }
+    }
+    work_free(&w);
+    result = Py_None;
+    Py_INCREF(result);
+release_o:
+    PyBuffer_Release(&vo);
+release_p:
+    PyBuffer_Release(&vp);
+release_b:
+    for (int a = 0; a < 3; a++) PyBuffer_Release(&v[a]);
+    return result;
+}
+
+/* refine(sx, sy, u, m, sigma, loss, k, iterations) -> (sx, sy, chi2): batch._refine, the
+ * damped robust Gauss-Newton (Levenberg, Marquardt scaling) of one source; the sums of the
+ * normal equations and every trial's chi^2 as the numpy path forms them */
+static PyObject *refine(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "refine(sx, sy, u, m, sigma, loss, k, iterations)");
+        return NULL;
+    }
+    Bearings b;
+    double sx = PyFloat_AsDouble(args[0]), sy = PyFloat_AsDouble(args[1]);
+    const long iterations = PyLong_AsLong(args[7]);
+    if (PyErr_Occurred() || get_loss(args[5], args[6], &b) < 0 || bind_numpy() < 0) return NULL;
+    Py_buffer v[3];
+    if (get_bearings(args + 2, v, &b) < 0) return NULL;
+    PyObject *result = NULL;
+    const Py_ssize_t n = b.n;
+    Work wa, wb;
+    double *sums = NULL;
+    memset(&wb, 0, sizeof wb);
+    if (work_new(&wa, 1, n, b.loss) < 0) goto release;
+    if (work_new(&wb, 1, n, b.loss) < 0) goto release;
+    sums = PyMem_Malloc((size_t)(n > 0 ? n : 1) * 5 * sizeof(double));
+    if (!sums) {
+        PyErr_NoMemory();
+        goto release;
+    }
+    Work *cur = &wa, *trial = &wb;
+    double chi;
+    fill_d(&b, cur, 0, sx, sy);
+    if (chi2_rows(&b, cur, 1, &chi) < 0) goto release;
+    double lam = 1e-6;
+    double *s00 = sums, *s01 = sums + n, *s11 = sums + 2 * n, *t0 = sums + 3 * n, *t1 = sums + 4 * n;
+    for (long it = 0; it < iterations; it++) {
+        const double *dx = cur->dx.p, *dy = cur->dy.p, *z = cur->z;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double rho2 = dx[i] * dx[i] + dy[i] * dy[i];
+            if (rho2 < 1e-300) rho2 = 1e-300;                       /* np.maximum: NaN stays */
+            const double w = weight(b.loss, b.k, fabs(z[i]));
+            const double jx = -dy[i] / rho2 / b.sig[i], jy = dx[i] / rho2 / b.sig[i];
+            s00[i] = w * jx * jx;
+            s01[i] = w * jx * jy;
+            s11[i] = w * jy * jy;
+            t0[i] = w * jx * z[i];
+            t1[i] = w * jy * z[i];
+        }
+        const double h00 = np_sum(s00, n), h01 = np_sum(s01, n), h11 = np_sum(s11, n);
+        const double g0 = np_sum(t0, n), g1 = np_sum(t1, n);
+        int improved = 0, converged = 0;
+        for (int j = 0; j < 12; j++) {
+            const double a00 = h00 * (1.0 + lam) + 1e-300, a11 = h11 * (1.0 + lam) + 1e-300;
+            const double det = a00 * a11 - h01 * h01;
+            if (!(det > 0)) {
+                lam *= 10.0;
+                continue;
+            }
+            const double tx = sx + -(a11 * g0 - h01 * g1) / det, ty = sy + -(a00 * g1 - h01 * g0) / det;
+            double c;
+            fill_d(&b, trial, 0, tx, ty);
+            if (chi2_rows(&b, trial, 1, &c) < 0) goto release;
+            if (isfinite(c) && c <= chi) {
+                converged = chi - c <= 1e-10 * (1.0 > chi ? 1.0 : chi);   /* Python's max(chi, 1.0) */
+                sx = tx;
+                sy = ty;
+                chi = c;
+                lam = 1e-12 > lam / 10.0 ? 1e-12 : lam / 10.0;
+                Work *t = cur;
+                cur = trial;
+                trial = t;
+                improved = 1;
+                break;
+            }
+            lam *= 10.0;
+        }
+        if (!improved || converged) break;
+    }
+    result = Py_BuildValue("(ddd)", sx, sy, chi);
+release:
+    PyMem_Free(sums);
+    work_free(&wa);
+    work_free(&wb);
+    for (int a = 0; a < 3; a++) PyBuffer_Release(&v[a]);
+    return result;
+}
+
+/* pairwise_sum(a) -> float: np_sum of a float64 buffer (batch.py's check and the tests) */
+static PyObject *pairwise_sum(PyObject *self, PyObject *arg) {
+    (void)self;
+    Py_buffer v;
+    if (get(arg, &v, 0, "a") < 0) return NULL;
+    const double s = np_sum(v.buf, v.len / 8);
+    PyBuffer_Release(&v);
+    return PyFloat_FromDouble(s);
+}
+
 static PyMethodDef methods[] = {
     {"choose", (PyCFunction)(void (*)(void))choose, METH_FASTCALL,
      "choose(cos, sin, out, family, name, maximise, terms, guard) -> (best allowed, best, allowed count)"},
@@ -317,10 +697,15 @@ static PyMethodDef methods[] = {
      "leg(cos, sin, out, name, terms, points, weights, priors, horizon): each hypothesis' leg criterion into out (J, n)"},
     {"update", (PyCFunction)(void (*)(void))update, METH_FASTCALL,
      "update(joint, source, at, var_m, out): the (u_K, s) covariance after predicted bearings from at, into out"},
+    {"chi2", (PyCFunction)(void (*)(void))chi2, METH_FASTCALL,
+     "chi2(points, u, m, sigma, loss, k, out, block): the bearings' chi^2 at each source, into out"},
+    {"refine", (PyCFunction)(void (*)(void))refine, METH_FASTCALL,
+     "refine(sx, sy, u, m, sigma, loss, k, iterations) -> (sx, sy, chi2): damped robust Gauss-Newton of the source"},
+    {"pairwise_sum", pairwise_sum, METH_O, "pairwise_sum(a) -> np.sum of a float64 buffer, as numpy sums it"},
     {NULL, NULL, 0, NULL},
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_plankernel", "The planner's one-step scoring kernel.",
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_plankernel", "The planner's one-step scoring and the source-only solve's kernels.",
                                     -1, methods};
 
 PyMODINIT_FUNC PyInit__plankernel(void) { return PyModule_Create(&module); }

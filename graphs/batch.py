@@ -14,10 +14,16 @@
 
 chi^2 is twice the graph error: the whitened sum of squares for Gaussian factors, twice
 the summed M-estimator loss with a robust one.
+
+:func:`source_chi2` and the refinement of :func:`solve_source` run in the compiled kernel
+(graphs/_plankernel.c, built by pip) when it is there, and in numpy otherwise: the same
+values bit for bit (the kernel takes its azimuths and logarithms from numpy and sums as
+``np.sum`` does).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -25,6 +31,7 @@ import gtsam
 import numpy as np
 
 from robustloc.errors import ObservabilityError
+from robustloc.graphs import planner as _planner
 from robustloc.graphs.factors import (azimuth_factor, bearing_noise, body_bearing_factor, odometry_factor,
                                       robust_loss, robust_weight)
 from robustloc.graphs.keys import SOURCE_KEY, pose_key
@@ -55,11 +62,47 @@ class SourceSolution:
 CHI2_BLOCK = 1 << 18
 
 
+#: the kernel's codes of factors.ROBUST_LOSSES
+_LOSS_CODES = {"none": 0, "huber": 1, "cauchy": 2}
+
+
+@functools.cache
+def _sums_like_numpy(kernel) -> bool:
+    """Whether the kernel's pairwise summation is this numpy's ``np.sum`` bit for bit (numpy
+    has changed how an add reduction starts; on any difference the numpy path runs)."""
+    rng = np.random.default_rng(0)
+    for n in (*range(1, 20), 127, 128, 129, 255, 256, 257, 1000, 4097, 70001):
+        a = rng.standard_normal(n) * np.exp(rng.uniform(-30.0, 30.0, n))
+        if kernel.pairwise_sum(a) != float(np.sum(a)):
+            return False
+    return True
+
+
+def _kernel_bearings(u, m, sigma, loss: str):
+    """The kernel and the bearings as it takes them (u (K, 2), m (K,), sigma (K,) float64, C
+    order), or None when the numpy path runs: no kernel, another loss (whose error the numpy
+    path raises), shapes that are not those of K bearings."""
+    kernel = _planner._kernel
+    if kernel is None or loss not in _LOSS_CODES or not _sums_like_numpy(kernel):
+        return None
+    u = np.ascontiguousarray(u, dtype=float)
+    m = np.ascontiguousarray(m, dtype=float)
+    if m.ndim != 1 or u.shape != (len(m), 2) or np.shape(sigma) not in ((), (1,), m.shape):
+        return None
+    return kernel, u, m, np.ascontiguousarray(np.broadcast_to(np.asarray(sigma, dtype=float), m.shape))
+
+
 def source_chi2(s: np.ndarray, u: np.ndarray, m: np.ndarray, sigma: np.ndarray, loss: str = "none",
                 k: float = 3.0) -> np.ndarray:
     """chi^2 = 2 sum rho(z) of the bearings (u (K, 2), m (K,), sigma (K,)) at sources ``s``
     (..., 2); broadcasts over leading axes of ``s``, evaluated in blocks of CHI2_BLOCK."""
     s = np.asarray(s, dtype=float)
+    kb = _kernel_bearings(u, m, sigma, loss) if s.ndim and s.shape[-1] == 2 else None
+    if kb is not None:
+        kernel, u, m, sigma = kb
+        out = np.empty(s.shape[:-1])
+        kernel.chi2(np.ascontiguousarray(s), u, m, sigma, _LOSS_CODES[loss], float(k), out, CHI2_BLOCK)
+        return out[()] if s.ndim == 1 else out
     per = max(1, CHI2_BLOCK // max(len(np.atleast_1d(m)), 1))
     if s.ndim > 1 and s.size // 2 > per:
         flat = s.reshape(-1, 2)
@@ -80,6 +123,11 @@ def _refine(s: np.ndarray, u, m, sigma, loss, k, iterations: int = 50) -> tuple[
     """Damped robust Gauss-Newton (Levenberg, Marquardt scaling) on the source from ``s``;
     returns (s, chi2). Stops when a step changes chi^2 by less than 1e-10 relative."""
     s = np.asarray(s, dtype=float).copy()
+    kb = _kernel_bearings(u, m, sigma, loss) if s.shape == (2,) else None
+    if kb is not None:
+        kernel, u, m, sigma = kb
+        sx, sy, chi = kernel.refine(float(s[0]), float(s[1]), u, m, sigma, _LOSS_CODES[loss], float(k), int(iterations))
+        return np.array([sx, sy]), chi
     chi = float(source_chi2(s, u, m, sigma, loss, k))
     lam = 1e-6
     for _ in range(iterations):
