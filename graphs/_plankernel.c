@@ -374,12 +374,12 @@ static double np_sum(const double *a, Py_ssize_t n) { return 0.0 + pairwise(a, n
 
 /* models.wrap_angle's array path: inside (-pi, pi] unchanged, else pi - mod(pi - a, 2 pi)
  * with numpy's floor-modulo (npy_divmod: fmod, plus the divisor when the signs differ, +0
- * for a zero remainder) */
+ * for a zero remainder). fmod(x, b) is exact, and for b <= |x| < 2b it is x -+ b, itself
+ * exact (Sterbenz): libm's fmod only beyond that */
 static const double PI = 3.141592653589793;
-static double wrap(double a) {
-    if (a > -PI && a <= PI) return a;
-    const double b = 2.0 * PI;
-    double mod = fmod(PI - a, b);
+static double wrap_outside(double a) {
+    const double b = 2.0 * PI, x = PI - a, ax = fabs(x);
+    double mod = ax < b ? x : ax < 2.0 * b ? (x > 0 ? x - b : x + b) : fmod(x, b);
     if (mod) {
         if ((b < 0) != (mod < 0)) mod += b;
     } else {
@@ -387,6 +387,8 @@ static double wrap(double a) {
     }
     return PI - mod;
 }
+
+static inline double wrap(double a) { return a > -PI && a <= PI ? a : wrap_outside(a); }
 
 /* a float64 numpy array of n elements and its buffer */
 typedef struct {
@@ -475,29 +477,38 @@ static void fill_d(const Bearings *b, Work *w, Py_ssize_t row, double sx, double
 static int chi2_rows(const Bearings *b, Work *w, Py_ssize_t rows, double *out) {
     const Py_ssize_t n = b->n;
     const double k = b->k, half_kk = 0.5 * k * k;
+    const double *m = b->m, *sig = b->sig;
+    double *z = w->z, *rho = w->rho;
     if (call_ufunc(np_arctan2, &w->dy, &w->dx, &w->az) < 0) return -1;
     for (Py_ssize_t r = 0; r < rows; r++) {
         const double *az = w->az.p + r * n;
-        for (Py_ssize_t i = 0; i < n; i++) {
-            const double z = wrap(az[i] - b->m[i]) / b->sig[i], a = fabs(z);
-            w->z[i] = z;
-            if (b->loss == 0) {
-                w->rho[i] = 0.5 * a * a;
-            } else if (b->loss == 1) {
-                w->rho[i] = a <= k ? 0.5 * a * a : k * a - half_kk;
-            } else {
-                const double q = a / k;
-                w->q.p[r * n + i] = q * q;
+        for (Py_ssize_t i = 0; i < n; i++) z[i] = wrap(az[i] - m[i]) / sig[i];
+        if (b->loss == 0) {
+            for (Py_ssize_t i = 0; i < n; i++) {
+                const double a = fabs(z[i]);
+                rho[i] = 0.5 * a * a;
             }
+        } else if (b->loss == 1) {
+            for (Py_ssize_t i = 0; i < n; i++) {
+                const double a = fabs(z[i]);
+                rho[i] = a <= k ? 0.5 * a * a : k * a - half_kk;
+            }
+        } else {
+            double *q = w->q.p + r * n;
+            for (Py_ssize_t i = 0; i < n; i++) {
+                const double a = fabs(z[i]) / k;
+                q[i] = a * a;
+            }
+            continue;
         }
-        if (b->loss != 2) out[r] = 2.0 * np_sum(w->rho, n);
+        out[r] = 2.0 * np_sum(rho, n);
     }
     if (b->loss == 2) {
         if (call_ufunc(np_log1p, &w->q, NULL, &w->lq) < 0) return -1;
         for (Py_ssize_t r = 0; r < rows; r++) {
             const double *lq = w->lq.p + r * n;
-            for (Py_ssize_t i = 0; i < n; i++) w->rho[i] = half_kk * lq[i];
-            out[r] = 2.0 * np_sum(w->rho, n);
+            for (Py_ssize_t i = 0; i < n; i++) rho[i] = half_kk * lq[i];
+            out[r] = 2.0 * np_sum(rho, n);
         }
     }
     return 0;
