@@ -242,3 +242,135 @@ def test_gated_source_solve_is_the_optimum_of_the_bearings_it_keeps():
     for gate in (0.0, 5.0):
         sol, keep = solve_source_gated(u, m, SIGMA, "huber", 3.0, gate=gate)
         assert keep.all() and np.array_equal(sol.source, one.source)
+
+
+# ----------------------------------------------------------------------------------------------
+# The compiled source solve (graphs/_plankernel.c) against the numpy path, bit for bit
+# ----------------------------------------------------------------------------------------------
+
+def _kernel_or_fail():
+    from robustloc.graphs import planner
+
+    assert planner._kernel is not None, "graphs/_plankernel.c is not built: pip install -e . (make venv)"
+    return planner._kernel
+
+
+def test_the_kernels_sum_is_np_sum_bit_for_bit():
+    """The kernel sums as np.sum does (pairwise, after numpy's 0.0 start), on random
+    float64 arrays of every length 1..2000 and a few longer, magnitudes over 30 decades."""
+    kernel = _kernel_or_fail()
+    rng = np.random.default_rng(21)
+    assert kernel.pairwise_sum(np.empty(0)) == 0.0 and math.copysign(1.0, kernel.pairwise_sum(-np.zeros(9))) == 1.0
+    for n in (*range(1, 2001), 4095, 4096, 8192, 8193, 65537, 262145):
+        a = rng.standard_normal(n) * np.exp(rng.uniform(-35.0, 35.0, n))
+        assert kernel.pairwise_sum(a) == float(np.sum(a)), n
+
+
+def _random_bearings(rng, n: int, case: int):
+    """K = n bearings of a random source from random positions: case 1 adds whole turns to
+    some azimuths and far-out values to others (the wrap's modulo), case 2 puts the source
+    on a position (rho^2 = 0), case 3 both."""
+    scale = 10.0 ** rng.uniform(-3.0, 2.0)
+    u = rng.normal(0.0, scale, (n, 2))
+    src = rng.normal(0.0, 3.0 * scale, 2)
+    m = np.arctan2(src[1] - u[:, 1], src[0] - u[:, 0]) + rng.normal(0.0, 0.1, n)
+    m[rng.random(n) < 0.1] = rng.uniform(-math.pi, math.pi)     # outliers
+    if case & 1:
+        m += 2.0 * math.pi * rng.integers(-4, 5, n)
+        m[rng.random(n) < 0.05] = rng.uniform(-1e4, 1e4)
+    if case & 2:
+        u[0] = src
+    sigma = rng.uniform(0.005, 0.5, n)
+    return u, m, sigma, src
+
+
+def test_the_compiled_source_solve_is_the_numpy_path_bit_for_bit(monkeypatch):
+    """source_chi2 (one source, a grid, blocks of CHI2_BLOCK), the refinement, solve_source
+    (source, chi^2, information, residuals, hypotheses), the gated solve and the range
+    profile are the numpy path's bit for bit with the kernel: every loss, K from 2 to 3000,
+    wrapped and far-out azimuths, a source on a position."""
+    from robustloc.graphs import batch, planner
+
+    kernel = _kernel_or_fail()
+    rng = np.random.default_rng(17)
+    sizes = (2, 3, 7, 8, 9, 20, 64, 127, 129, 200, 517, 3000)
+
+    def both(f):
+        out = []
+        for k in (kernel, None):
+            monkeypatch.setattr(planner, "_kernel", k)
+            out.append(f())
+        return out
+
+    for i in range(48):
+        n = sizes[i % len(sizes)]
+        u, m, sigma, src = _random_bearings(rng, n, i % 4)
+        loss = ROBUST_LOSSES[i % len(ROBUST_LOSSES)]
+        k = float(rng.uniform(0.5, 4.0))
+        monkeypatch.setattr(planner, "_kernel", kernel)
+        assert batch._kernel_bearings(u, m, sigma, loss) is not None     # the kernel path is the one taken
+        grid = src + rng.normal(0.0, 2.0, (int(rng.integers(1, 400)), 2)) * np.abs(src).max()
+        grid[0] = u[0]
+        a, b = both(lambda: batch.source_chi2(grid, u, m, sigma, loss, k))
+        assert np.array_equal(a, b, equal_nan=True), (i, n, loss)
+        cube = grid[: len(grid) // 2 * 2].reshape(2, -1, 2)
+        a, b = both(lambda: batch.source_chi2(cube, u, m, sigma, loss, k))
+        assert a.shape == b.shape == cube.shape[:-1] and np.array_equal(a, b, equal_nan=True)
+        a, b = both(lambda: batch.source_chi2(grid[0], u, m, sigma, loss, k))
+        assert type(a) is type(b) and (a == b or (np.isnan(a) and np.isnan(b)))
+        (sa, ca), (sb, cb) = both(lambda: batch._refine(grid[-1], u, m, sigma, loss, k))
+        assert np.array_equal(sa, sb) and (ca == cb or (math.isnan(ca) and math.isnan(cb))), (i, n, loss)
+        a, b = both(lambda: solve_source(u, m, sigma, loss, k, extra=(src + 0.1,)))
+        assert (np.array_equal(a.source, b.source) and a.chi2 == b.chi2 and np.array_equal(a.info, b.info)
+                and np.array_equal(a.z, b.z) and a.hypotheses == b.hypotheses), (i, n, loss)
+        if n <= 600:
+            (a, ka), (b, kb) = both(lambda: solve_source_gated(u, m, sigma, loss, k, gate=3.0))
+            assert np.array_equal(ka, kb) and np.array_equal(a.source, b.source) and a.chi2 == b.chi2
+            a, b = both(lambda: range_profile(u, m, sigma, u[-1], src, (0.5, 1.0, 2.0), loss, k, directions=61))
+            assert np.array_equal(a, b, equal_nan=True)
+
+
+def test_the_kernel_refuses_inconsistent_arrays():
+    """The kernel's own checks: bearings of different lengths, an unknown loss code."""
+    kernel = _kernel_or_fail()
+    u, m, s, out = np.zeros((3, 2)), np.zeros(3), np.ones(3), np.empty(1)
+    with pytest.raises(ValueError, match="u must be"):
+        kernel.chi2(np.zeros(2), u, m[:2], s, 0, 3.0, out, 1 << 18)
+    with pytest.raises(ValueError, match="loss"):
+        kernel.refine(0.0, 1.0, u, m, s, 3, 3.0, 50)
+    with pytest.raises(ValueError, match="points"):
+        kernel.chi2(np.zeros(4), u, m, s, 0, 3.0, out, 1 << 18)
+
+
+_NO_KERNEL = """
+import sys
+sys.modules["robustloc.graphs._plankernel"] = None    # as a tree that pip did not build
+import numpy as np
+from robustloc.graphs import planner
+from robustloc.graphs.batch import solve_source, source_chi2
+assert not planner.kernel_loaded()
+rng = np.random.default_rng(5)
+for loss in ("none", "huber", "cauchy"):
+    u = rng.normal(0.0, 1.0, (150, 2))
+    m = np.arctan2(2.0 - u[:, 1], 1.0 - u[:, 0]) + rng.normal(0.0, 0.1, 150) + 2 * np.pi * rng.integers(-2, 3, 150)
+    sol = solve_source(u, m, 0.1, loss, 2.0)
+    grid = source_chi2(rng.normal(0.0, 3.0, (300, 2)), u, m, np.full(150, 0.1), loss, 2.0)
+    print(loss, *(float(v).hex() for v in (*sol.source, sol.chi2, *sol.info.ravel(), *sol.z, *grid)))
+"""
+
+
+def test_without_the_kernel_the_source_solve_gives_the_same_bits():
+    """A tree without the compiled kernel (its import blocked in a fresh interpreter) solves
+    with the numpy path, and gets the same source, chi^2, information, residuals and grid
+    chi^2 as this process's compiled kernel, bit for bit."""
+    import subprocess
+    import sys
+
+    _kernel_or_fail()
+    code = _NO_KERNEL.replace('sys.modules["robustloc.graphs._plankernel"] = None', "")
+    code = code.replace("assert not planner.kernel_loaded()", "assert planner.kernel_loaded()")
+    runs = [subprocess.run([sys.executable, "-c", c], capture_output=True, text=True, timeout=300, check=False)
+            for c in (_NO_KERNEL, code)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr[-2000:]
+    assert runs[0].stdout == runs[1].stdout and len(runs[0].stdout.splitlines()) == 3
