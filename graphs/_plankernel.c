@@ -553,8 +553,10 @@ static int get_loss(PyObject *loss, PyObject *k, Bearings *b) {
 }
 
 /* chi2(points, u, m, sigma, loss, k, out, block): batch.source_chi2 at the N sources
- * points (N, 2) into out (N,), evaluated `block` // K sources at a time (as the numpy path
- * bounds its temporaries) */
+ * points (N, 2) into out (N,), min(block, CACHE_BLOCK) // K sources at a time: the numpy
+ * path's bound on its temporaries, and work arrays that stay in cache (and below malloc's
+ * mmap threshold, whose fresh pages would fault on every call) */
+#define CACHE_BLOCK 8192
 static PyObject *chi2(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     if (nargs != 8) {
@@ -574,7 +576,7 @@ static PyObject *chi2(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
         PyErr_SetString(PyExc_ValueError, "points must be (N, 2) and out (N,)");
         goto release_o;
     }
-    Py_ssize_t per = block / (n > 1 ? n : 1);
+    Py_ssize_t per = (block < CACHE_BLOCK ? block : CACHE_BLOCK) / (n > 1 ? n : 1);
     if (per < 1) per = 1;
     const double *pts = vp.buf;
     double *out = vo.buf;
