@@ -166,7 +166,8 @@ def source_hypotheses(u: np.ndarray, m: np.ndarray, extra=()) -> np.ndarray:
     extent = max(extent, 1e-6)
     idx = sorted({int(round(f * (len(m) - 1))) for f in HYPOTHESIS_LINES})
     t = HYPOTHESIS_RANGES * extent
-    pts = [u[i] + t[:, None] * np.array([math.cos(m[i]), math.sin(m[i])]) for i in idx]
+    lines = np.array([[math.cos(m[i]), math.sin(m[i])] for i in idx])
+    pts = [(u[idx][:, None, :] + t[None, :, None] * lines[:, None, :]).reshape(-1, 2)]
     pts += [np.asarray(e, dtype=float).reshape(1, 2) for e in extra if e is not None]
     return np.concatenate(pts, axis=0)
 
@@ -190,12 +191,14 @@ def solve_source(positions, azimuths, sigmas, loss: str = "none", k: float = 3.0
     chi = source_chi2(cand, u, m, sig, loss, k)
     order = np.argsort(chi, kind="stable")
     picked: list[np.ndarray] = []
+    apart: list[float] = []     # a picked start's exclusion radius, 0.2 of its range from the last position
     for i in order:
         c = cand[i]
         if not np.isfinite(chi[i]):
             break
-        if all(np.linalg.norm(c - p) > 0.2 * max(np.linalg.norm(p - u[-1]), 1e-9) for p in picked):
+        if all(np.linalg.norm(c - p) > r for p, r in zip(picked, apart)):
             picked.append(c)
+            apart.append(0.2 * max(np.linalg.norm(c - u[-1]), 1e-9))
         if len(picked) >= refine:
             break
     for e in extra:   # explicit starts are always refined
