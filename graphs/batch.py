@@ -87,9 +87,13 @@ def _kernel_bearings(u, m, sigma, loss: str):
         return None
     u = np.ascontiguousarray(u, dtype=float)
     m = np.ascontiguousarray(m, dtype=float)
-    if m.ndim != 1 or u.shape != (len(m), 2) or np.shape(sigma) not in ((), (1,), m.shape):
+    if m.ndim != 1 or u.shape != (len(m), 2):
         return None
-    return kernel, u, m, np.ascontiguousarray(np.broadcast_to(np.asarray(sigma, dtype=float), m.shape))
+    if type(sigma) is not np.ndarray or sigma.shape != m.shape:
+        if np.shape(sigma) not in ((), (1,), m.shape):
+            return None
+        sigma = np.broadcast_to(np.asarray(sigma, dtype=float), m.shape)
+    return kernel, u, m, np.ascontiguousarray(sigma, dtype=float)
 
 
 def source_chi2(s: np.ndarray, u: np.ndarray, m: np.ndarray, sigma: np.ndarray, loss: str = "none",
