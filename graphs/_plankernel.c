@@ -22,8 +22,9 @@
  * guard (float64): los_on, cos_los, sin_los, threshold, radius, d0x, d0y, step, range_now
  *   (los_on 0 and radius 0: the guard allows every heading)
  *
- * Also here: leg (the expected family's leg recursion) and update (the other vehicles'
- * pending bearings in one Kalman update), each described where it is defined below.
+ * Also here: leg (the expected family's leg recursion), update (the other vehicles'
+ * pending bearings in one Kalman update) and the source-only solve of graphs/batch.py (chi2,
+ * refine, pairwise_sum), each described where it is defined below.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>

@@ -407,8 +407,9 @@ except ImportError:  # pragma: no cover - a source tree not installed with pip
 
 
 def kernel_loaded() -> bool:
-    """Whether the compiled kernel (graphs/_plankernel.c, built by pip) plans; without it
-    the numpy path makes the same decisions, several times slower."""
+    """Whether the compiled kernel (graphs/_plankernel.c, built by pip) plans and solves the
+    source (graphs/batch.py); without it the numpy paths give the same values, several
+    times slower."""
     return _kernel is not None
 
 
