@@ -38,3 +38,13 @@ def test_make_bench_runs_every_benchmark_that_needs_no_input():
         assert words == [], f"{script} needs {words}"
     needs = subprocess.run([sys.executable, str(BENCHMARKS / "no_guard.py")], capture_output=True, text=True, timeout=60)
     assert needs.returncode == 2 and "dirs" in needs.stderr
+
+
+@pytest.mark.parametrize(("args", "says"), [(["--runs", "0"], "--runs must be at least 1"),
+                                            (["--sizes", "20,x"], "--sizes must be integers"),
+                                            (["--sizes", "1"], "--sizes must be bearing counts")])
+def test_source_solve_refuses_what_it_cannot_time(args, says):
+    p = subprocess.run([sys.executable, str(BENCHMARKS / "source_solve.py"), *args], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.strip().splitlines()[-1].startswith(f"source_solve.py: error: {says}") and "Traceback" not in p.stderr
