@@ -8,7 +8,9 @@ exactly the bytes received (CRC and signature intact).
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import operator
 import struct
 from dataclasses import dataclass
 from types import ModuleType
@@ -56,6 +58,59 @@ def new_mavlink(source_system: int, source_component: int, dialect: str | Module
     mav = module.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
     mav.robust_parsing = True
     return mav
+
+
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")   # magic, len, incompat, compat, seq, sys, comp, msgid lo16, hi8
+_CRC = struct.Struct("<H")
+_SIGN_HEAD = struct.Struct("<BQ")             # link id, timestamp (its low 6 bytes go on the wire)
+
+
+class FramePacker:
+    """The MAVLink 2 frame of one message type from its field values, byte for byte what
+    pymavlink's ``msg.pack(mav)`` gives (the payload's trailing zeros cut, the CRC with the
+    type's crc_extra, the signature when ``mav.signing.sign_outgoing``, whose timestamp it
+    then advances by one as pymavlink does), without the header and buffer objects
+    pymavlink builds on every call. Like ``msg.pack`` it leaves ``mav.seq`` as it is;
+    unlike it, the message object is not changed (no ``get_msgbuf()`` afterwards).
+    For message types without array fields (:func:`frame_packers`)."""
+
+    __slots__ = ("msgid", "_payload", "_fields", "_extra", "_crc")
+
+    def __init__(self, message_class: type, dialect: ModuleType) -> None:
+        if any(message_class.array_lengths):
+            raise ConfigError(f"{message_class.msgname} has array fields: no precomputed packer")
+        self.msgid = message_class.id
+        self._payload = message_class.unpacker
+        self._fields = operator.attrgetter(*message_class.ordered_fieldnames)
+        self._extra = bytes((message_class.crc_extra,))
+        self._crc = dialect.x25crc   # pymavlink's own CRC (fastcrc's C one when installed)
+
+    def pack_message(self, msg: Any, mav: Any) -> bytes:
+        """The frame of ``msg`` (an instance of this packer's type) with ``mav``'s ids."""
+        return self.pack(mav, self._fields(msg))
+
+    def pack(self, mav: Any, values: tuple) -> bytes:
+        """The frame of the field values ``values``, in the type's wire order."""
+        payload = self._payload.pack(*values).rstrip(b"\0") or b"\0"
+        signing = mav.signing
+        signed = signing.sign_outgoing
+        msgid = self.msgid
+        frame = _HEADER_V2.pack(MAGIC_V2, len(payload), IFLAG_SIGNED if signed else 0, 0, mav.seq, mav.srcSystem,
+                                mav.srcComponent, msgid & 0xFFFF, msgid >> 16) + payload
+        frame += _CRC.pack(self._crc(frame[1:] + self._extra).crc)
+        if not signed:
+            return frame
+        frame += _SIGN_HEAD.pack(signing.link_id, signing.timestamp)[:7]
+        frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
+        signing.timestamp += 1
+        return frame
+
+
+def frame_packers(dialect: ModuleType, names: tuple[str, ...]) -> dict[type, FramePacker]:
+    """{message class: its :class:`FramePacker`} for the message ``names`` (such as
+    ``"SET_POSITION_TARGET_LOCAL_NED"``) that ``dialect`` has."""
+    classes = (dialect.mavlink_map.get(getattr(dialect, f"MAVLINK_MSG_ID_{name}", None)) for name in names)
+    return {cls: FramePacker(cls, dialect) for cls in classes if cls is not None}
 
 
 def frame_length(buf: bytes | bytearray | memoryview, offset: int = 0) -> int | None:

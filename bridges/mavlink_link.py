@@ -31,7 +31,7 @@ import zenoh
 from robustloc.bridges import keys
 from robustloc.bridges.framing import (
     BAD_CRC, BAD_SIGNATURE, GARBAGE, TRUNCATED, UNKNOWN_ID, UNSIGNED_REJECTED,
-    decode_frame, load_dialect, new_mavlink, split_frames,
+    decode_frame, frame_packers, load_dialect, new_mavlink, split_frames,
 )
 from robustloc.bridges.signing import LinkSigner, SigningConfig, verify_only
 from robustloc.errors import InputError, TransportError
@@ -43,6 +43,10 @@ SIDES = ("vehicle", "gcs")
 __all__ = ["MavlinkLink", "new_mavlink", "mav", "SIDES"]
 
 MessageCallback = Callable[[Any], None]
+
+#: message types packed by a precomputed :class:`~robustloc.bridges.framing.FramePacker`
+#: instead of pymavlink's ``msg.pack``: the service's target, on the loop's critical path
+FAST_PACKED = ("SET_POSITION_TARGET_LOCAL_NED",)
 
 
 def mav(source_system: int, source_component: int, dialect: str = "ardupilotmega") -> Any:
@@ -93,6 +97,7 @@ class MavlinkLink:
         self.side = side
         self.dialect = load_dialect(dialect)
         self._mav = new_mavlink(source_system, source_component, self.dialect)
+        self._packers = frame_packers(self.dialect, FAST_PACKED)
         self._codec_lock = threading.Lock()
         self._pub_lock = threading.Lock()
         self._send_lock = threading.Lock()
@@ -208,7 +213,8 @@ class MavlinkLink:
         with self._codec_lock:
             if self._signer is not None:
                 self._signer.before_send()
-            frame = bytes(msg.pack(self._mav))
+            packer = self._packers.get(type(msg))
+            frame = bytes(msg.pack(self._mav)) if packer is None else packer.pack_message(msg, self._mav)
             self._mav.seq = (self._mav.seq + 1) % 256
         return frame
 
