@@ -183,27 +183,40 @@ class Bearing(_Message):
     clock: str = "boot"
 
     def __post_init__(self) -> None:
-        kind = self.TYPE
+        # a bearing starts every step of the service's loop: a field already of its type
+        # (a finite float, an int, a str: what JSON decodes to) is kept as it is, the rest
+        # goes through the checks that convert or refuse it
+        kind, setattr_ = self.TYPE, object.__setattr__
         if self.clock not in BEARING_CLOCKS:
             raise _fail(kind, "clock", f"must be one of {BEARING_CLOCKS}, got {self.clock!r}")
-        object.__setattr__(self, "vehicle", _int(self.vehicle, kind, "vehicle"))
-        if not 0 <= self.vehicle <= 255:
-            raise _fail(kind, "vehicle", f"must be a MAVLink system id 0..255, got {self.vehicle}")
-        object.__setattr__(self, "time", _float(self.time, kind, "time"))
-        azimuth = _float(self.azimuth, kind, "azimuth")
+        vehicle = self.vehicle
+        if type(vehicle) is not int:
+            setattr_(self, "vehicle", vehicle := _int(vehicle, kind, "vehicle"))
+        if not 0 <= vehicle <= 255:
+            raise _fail(kind, "vehicle", f"must be a MAVLink system id 0..255, got {vehicle}")
+        t = self.time
+        if type(t) is not float or t - t != 0.0:   # t - t is nan for nan and inf
+            setattr_(self, "time", _float(t, kind, "time"))
+        azimuth = self.azimuth
+        if type(azimuth) is not float or azimuth - azimuth != 0.0:
+            azimuth = _float(azimuth, kind, "azimuth")
         if abs(azimuth) > MAX_AZIMUTH:   # a sensor reports a wrapped angle; 1e300 rad is noise
             raise _fail(kind, "azimuth", f"must be within +-{MAX_AZIMUTH:g} rad, got {azimuth:g}")
-        object.__setattr__(self, "azimuth", wrap_angle(azimuth))
+        setattr_(self, "azimuth", wrap_angle(azimuth))
         if self.frame not in BEARING_FRAMES:
             raise _fail(kind, "frame", f"must be one of {BEARING_FRAMES}, got {self.frame!r}")
-        sigma = _float(self.sigma, kind, "sigma")
+        sigma = self.sigma
+        if type(sigma) is not float or sigma - sigma != 0.0:
+            setattr_(self, "sigma", sigma := _float(sigma, kind, "sigma"))
         if not MIN_SIGMA <= sigma <= math.pi:
             raise _fail(kind, "sigma", f"must be in [{MIN_SIGMA:g}, pi] rad, got {sigma:g}")
-        object.__setattr__(self, "sigma", sigma)
-        object.__setattr__(self, "sensor", _str(self.sensor, kind, "sensor"))
-        object.__setattr__(self, "seq", _int(self.seq, kind, "seq"))
-        if not 0 <= self.seq < 2**63:
-            raise _fail(kind, "seq", f"must be in 0..2**63-1, got {self.seq}")
+        if type(self.sensor) is not str:
+            setattr_(self, "sensor", _str(self.sensor, kind, "sensor"))
+        seq = self.seq
+        if type(seq) is not int:
+            setattr_(self, "seq", seq := _int(seq, kind, "seq"))
+        if not 0 <= seq < 2**63:
+            raise _fail(kind, "seq", f"must be in 0..2**63-1, got {seq}")
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from robustloc.bridges.messages import Diagnostics, Estimate, Plan
+from robustloc.bridges.messages import Diagnostics, Estimate, MessageError, Plan
 from robustloc.bridges.signing import PayloadKeys
 from robustloc.errors import InputError, RobustlocError
 from robustloc.graphs.estimator import EstimateSnapshot, make_estimator
@@ -253,12 +253,12 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         seqs = durable.result()
         self.timings["journal_ms"] = self.journal.last_write_ms
         self.timings["flush_ms"] = 1e3 * (time.perf_counter() - t0)
-        for vs, _plan in decisions:   # targets first: they are what the loop latency is made of
+        for vs, _chosen in decisions:   # targets first: they are what the loop latency is made of
             self._send_target(vs, now)
         if decisions and received is not None:
             self.timings["service_ms"] = 1e3 * (time.perf_counter() - received)
         if decisions:
-            decisions = [(vs, self._shown(p)) for vs, p in decisions]
+            decisions = [(vs, self._shown(self._plan_message(vs, c))) for vs, c in decisions]
             self.journal.defer([("plan", vs.vehicle, journaled_plan(p)) for vs, p in decisions])
         for i, why in refused:
             self.reject("estimator", f"refused journal #{seqs[i]}: {why}", publish=False)
@@ -307,7 +307,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             vs.phase, vs.target, vs.arrival_time = Phase.IDLE, None, None
         for vs in completed:
             self._check_budgets(vs)
-        decisions = [(vs, self._decide(vs)) for vs in self.vehicles.values() if self._can_plan(vs, now)]
+        decisions = [(vs, self._choose(vs)) for vs in self.vehicles.values() if self._can_plan(vs, now)]
         self.timings["compute_ms"] = 1e3 * (time.perf_counter() - t0)
         return snap, refused, decisions
 
@@ -345,6 +345,12 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
 
     def _decide(self, vs: VehicleState) -> Plan:
         """Choose the vehicle's next target and take it as pending (in memory only)."""
+        return self._plan_message(vs, self._choose(vs))
+
+    def _choose(self, vs: VehicleState) -> tuple:
+        """:meth:`_decide` up to the target (the vehicle's target, heading and phase set):
+        what :meth:`_plan_message` makes the Plan of. A step's flush sends the target
+        before it builds the Plan, which only its journal row and its publication need."""
         t0, cpu0 = time.perf_counter(), time.thread_time()
         dec, criterion = self.decision(vs)
         heading, score = dec.heading, dec.score
@@ -355,14 +361,21 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         cur = vs.telemetry[-1]
         r = self._step()
         target = (cur[1] + r * math.cos(heading), cur[2] + r * math.sin(heading))
+        if not (math.isfinite(target[0]) and math.isfinite(target[1])):   # as the Plan refuses it: before any change
+            raise MessageError(f"plan: field 'target' must be finite, got {target!r} (heading {heading!r})")
         step = sum(o.steps for o in self.vehicles.values())
-        plan = Plan(vehicle=vs.vehicle, step=step, heading=heading, target=(target[0], target[1], 0.0),
-                    criterion=criterion, score=score if math.isfinite(score) else 0.0, time=cur[0])
-        self.last_plan[vs.vehicle] = plan
         if self.config.plan_candidates:
             self._unshown[vs.vehicle] = dec   # its scored grid: :meth:`_shown`, once the target is sent
         vs.target, vs.heading, vs.phase, vs.resends = target, heading, Phase.MOVING, 0
         vs.count_plan()
+        return step, heading, criterion, score, cur[0]
+
+    def _plan_message(self, vs: VehicleState, chosen: tuple) -> Plan:
+        """The Plan of a choice of :meth:`_choose` (also kept as the vehicle's last plan)."""
+        step, heading, criterion, score, t = chosen
+        plan = Plan(vehicle=vs.vehicle, step=step, heading=heading, target=(vs.target[0], vs.target[1], 0.0),
+                    criterion=criterion, score=score if math.isfinite(score) else 0.0, time=t)
+        self.last_plan[vs.vehicle] = plan
         return plan
 
     def _shown(self, plan: Plan) -> Plan:

@@ -509,12 +509,10 @@ class Service:
                     self._handle(core, item, now)
                     # drain what is already there before the periodic work (DRAIN_BATCH)
                     for _ in range(self.drain_batch):
-                        try:
-                            item = self._queue.get_nowait()
-                        except queue.Empty:
+                        if self._queue.empty():   # (one consumer: not empty, the get succeeds)
                             self._caught_up_now()
                             break
-                        self._handle(core, item, time.monotonic())
+                        self._handle(core, self._queue.get_nowait(), time.monotonic())
                 core.tick(time.monotonic())
                 # inputs first: the snapshot waits for a quiet moment (at most SNAPSHOT_AGE s)
                 if self._queue.empty() or time.monotonic() - self._refreshed > SNAPSHOT_AGE:

@@ -119,7 +119,7 @@ class BearingIntake:
                 self.reject("bearing", f"vehicle {b.vehicle} {b.sensor} seq {b.seq} at {b.time:.3f} s is already "
                                        f"journaled with another azimuth ({known:.6f} rad): conflict, refused")
             return
-        if any(bearing_key(h.sensor, h.seq, h.time, h.azimuth) == key for _w, h in vs.held):
+        if vs.held and any(bearing_key(h.sensor, h.seq, h.time, h.azimuth) == key for _w, h in vs.held):
             self.counters["bearing.already_held"] += 1
             return
         # until live telemetry arrives (just after a restart) the newest journaled pose is the reference
@@ -151,7 +151,7 @@ class BearingIntake:
             vs.held.append((now, b))
             self.counters["bearing.held"] += 1
             return
-        self._stage(vs, b)
+        self._stage(vs, b, key)
 
     def _release_held(self, vs: VehicleState, now: float, force: bool = False) -> None:
         if not vs.held or not vs.telemetry:   # no live telemetry yet: nothing to attach a pose to
@@ -164,10 +164,11 @@ class BearingIntake:
                 keep.append((wall, b))
         vs.held = keep
 
-    def _stage(self, vs: VehicleState, b: Bearing) -> None:
+    def _stage(self, vs: VehicleState, b: Bearing, key: tuple | None = None) -> None:
         """Accept a checked bearing: associate it with a pose and stage its journal events
         (odometry step if the vehicle moved, then the bearing); :meth:`flush` makes them
-        durable in one transaction and only then applies them."""
+        durable in one transaction and only then applies them. ``key``: its
+        :func:`bearing_key`, if the caller has it."""
         v = vs.vehicle
         if b.time < vs.pose_times[-1] - 1e-9:
             # late but within the window: the pose at its time
@@ -192,7 +193,8 @@ class BearingIntake:
         ev = {"vehicle": v, "pose_index": k, "azimuth": b.azimuth, "azimuth_raw": b.azimuth, "frame": b.frame,
               "sigma": max(b.sigma, floor), "sigma_reported": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
         self._staged.append(("bearing", v, ev))
-        vs.remember(bearing_key(b.sensor, b.seq, b.time, b.azimuth), b.azimuth, b.time, self.config.reorder_window)
+        vs.remember(key or bearing_key(b.sensor, b.seq, b.time, b.azimuth), b.azimuth, b.time,
+                    self.config.reorder_window)
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
 
     def _register(self, vs: VehicleState, t: float, x: float, y: float) -> None:
