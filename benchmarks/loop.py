@@ -28,6 +28,18 @@ with the ping run after the loop). Then (unless ``--no-hog``) the same run again
 one CPU-hog process (a pure-Python busy loop, one of the machine's CPUs' worth):
 ``overhead_p50_ms_loaded`` and ``ping_p50_ms_loaded``, with the ratios of both runs'
 overhead to their ping (``overhead_vs_ping``, ``overhead_vs_ping_loaded``).
+
+``--floor`` adds a run of the same loop against the service's *skeleton* (:func:`skeleton`,
+its own process, started as ``loop.py --skeleton ENDPOINT JOURNAL``): the service's
+structure without its logic. Its Zenoh session, bearing subscriber and MAVLink link are
+made as the service makes them; the callback hands the bearing to a worker thread; the
+worker decodes it (``Bearing.from_bytes``), sends two rows to the service's
+:class:`~robustloc.service.journal.Journal` (its writer process, kept off the worker's
+CPU), runs ``--floor-compute`` ms of Python in place of the update and the plan, waits
+until the rows are durable and sends the target through the link (the service's
+packer), then yields as the service does. Its overhead (``floor_overhead_p50_ms``,
+``floor_vs_ping``) is what this design costs beyond the ping on this machine at this
+moment with no service logic at all.
 """
 
 from __future__ import annotations
@@ -150,14 +162,98 @@ with zenoh.open(conf) as s:
 """
 
 
-def run(steps: int, rate: float, warmup: int, lag: int | None = None) -> dict:
-    """Service and echo peer in their own processes; the vehicle side here."""
+def skeleton(endpoint: str, journal_path: str, compute_ms: float, prefix: str = "robustloc") -> None:
+    """The service's structure without its logic (see the module docstring), until stdin closes."""
+    import zenoh.ext
+
+    from robustloc.bridges import autopilot
+    from robustloc.service.daemon import SWITCH_INTERVAL
+    from robustloc.service.journal import Journal
+
+    sys.setswitchinterval(SWITCH_INTERVAL)
+    session = open_session(ZenohSettings(listen=(endpoint,)))
+    journal = Journal(journal_path)
+    link = MavlinkLink(session, 1, side="gcs", prefix=prefix, source_system=255, source_component=190, inline=True,
+                       recv_queue=False)
+    inbox: queue.Queue = queue.Queue(maxsize=4096)
+    est_pub = session.declare_publisher(keys.estimate(prefix))
+    count = [0]
+    first = threading.Event()
+
+    def on_mavlink(msg) -> None:   # the first position gets the first target, as a running mission's
+        if msg.get_type() == "LOCAL_POSITION_NED" and not first.is_set():
+            inbox.put(("position",))
+
+    link.add_callback(on_mavlink)
+    sub = zenoh.ext.declare_advanced_subscriber(
+        session, f"{prefix}/*/bearing", lambda smp: inbox.put(("bearing", smp.payload.to_bytes(), time.perf_counter())),
+        history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+        recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+    state = session.declare_queryable(
+        keys.service_queryable(prefix, "state"),
+        lambda q: q.reply(keys.service_queryable(prefix, "state"), json.dumps({"estimate": {"bearings": count[0]}})))
+    mav = new_mavlink(255, 190)
+
+    def target(x: float, y: float, stamp: int) -> None:
+        link.send(autopilot.encode(mav, 1, autopilot.GoTo(x, y, stamp)))
+        os.sched_yield()
+
+    def work() -> None:
+        x = y = 0.0
+        while True:
+            item = inbox.get()
+            if item is None:
+                return
+            if item[0] == "position":
+                first.set()
+                target(x, y, 0)
+                continue
+            received = item[2]
+            t0 = time.perf_counter()
+            b = Bearing.from_bytes(item[1])
+            count[0] += 1
+            durable = journal.append_many_async([("bearing", 1, {"azimuth": b.azimuth, "time": b.time}),
+                                                 ("update", None, {"bearings": 1})])
+            t1 = time.perf_counter()
+            while time.perf_counter() < t1 + compute_ms / 1e3:   # in place of the update and the plan
+                pass
+            t2 = time.perf_counter()
+            durable.result()
+            t3 = time.perf_counter()
+            y += 0.01
+            target(x, y, int(1000 * b.time))
+            t4 = time.perf_counter()
+            ms = lambda a, b: 1e3 * (b - a)  # noqa: E731
+            est_pub.put(Estimate(step=count[0], time=time.time(), source=None, source_cov=None, poses={},
+                                 observable=False, reason="skeleton",
+                                 timings={"update_ms": ms(t1, t2), "plan_ms": 0.0, "ingest_ms": ms(received, t0),
+                                          "journal_ms": journal.last_write_ms, "compute_ms": ms(t1, t2),
+                                          "flush_ms": ms(t0, t3), "service_ms": ms(received, t4)}).to_bytes())
+
+    worker = threading.Thread(target=work, daemon=True)
+    worker.start()
+    print("robustloc serve (skeleton)", flush=True)
+    sys.stdin.read()
+    inbox.put(None)
+    worker.join(5)
+    for entity in (sub, state, est_pub):
+        entity.undeclare()
+    link.close()
+    journal.close()
+    session.close()
+
+
+def run(steps: int, rate: float, warmup: int, lag: int | None = None, floor_ms: float | None = None) -> dict:
+    """Service (or, with ``floor_ms``, its skeleton computing that long) and echo peer in
+    their own processes; the vehicle side here."""
     svc_ep, echo_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     tmp = Path(tempfile.mkdtemp(prefix="robustloc-loop-"))
-    service = subprocess.Popen([sys.executable, "-m", "robustloc.cli", "serve", "--journal", str(tmp / "journal.db"),
-                                "--max-steps", "0", "--criterion", "posterior-d", "--zenoh-listen", svc_ep]
-                               + ([] if lag is None else ["--lag", str(lag)]),
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if floor_ms is None:
+        cmd = [sys.executable, "-m", "robustloc.cli", "serve", "--journal", str(tmp / "journal.db"), "--max-steps", "0",
+               "--criterion", "posterior-d", "--zenoh-listen", svc_ep] + ([] if lag is None else ["--lag", str(lag)])
+    else:
+        cmd = [sys.executable, __file__, "--skeleton", svc_ep, str(tmp / "journal.db"), "--floor-compute", str(floor_ms)]
+    service = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     echo = subprocess.Popen([sys.executable, "-c", ECHO, echo_ep], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             text=True)
     lat, ping = [], []
@@ -200,6 +296,7 @@ def run(steps: int, rate: float, warmup: int, lag: int | None = None) -> dict:
             b.close()
     finally:
         service.send_signal(signal.SIGTERM)
+        service.stdin.close()
         echo.stdin.close()
         for proc in (service, echo):
             try:
@@ -227,7 +324,14 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=120)
     ap.add_argument("--lag", type=int, default=None, help="the service's fixed-lag window (default: its own)")
     ap.add_argument("--no-hog", action="store_true", help="skip the second run beside a CPU hog")
+    ap.add_argument("--floor", action="store_true", help="then run the loop against the service's skeleton")
+    ap.add_argument("--floor-compute", type=float, default=None, metavar="MS",
+                    help="the skeleton's Python in place of update + plan (default: the service run's p50)")
+    ap.add_argument("--skeleton", nargs=2, metavar=("ENDPOINT", "JOURNAL"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.skeleton:
+        skeleton(*args.skeleton, compute_ms=args.floor_compute)
+        return
     r = run(args.steps, args.rate, args.warmup, args.lag)
     loaded = None
     if not args.no_hog:
@@ -238,6 +342,10 @@ def main() -> None:
             hog.kill()
             hog.wait()
     p = r["p"]
+    floor = None
+    if args.floor:
+        floor = run(args.steps, args.rate, args.warmup,
+                    floor_ms=args.floor_compute if args.floor_compute is not None else p(r["comp"], 50))
     print(f"machine: {platform.machine()} python {platform.python_version()}; {args.steps} steps at "
           f"{args.rate:g} Hz after {args.warmup} warm-up steps, a ping half a period after each; "
           f"graph ended with {r['bearings']} bearings; {r['paired']} steps paired with the service's timings")
@@ -289,6 +397,22 @@ def main() -> None:
                       "input -> worker": round(p(loaded["ingest_ms"], 50), 3),
                       "target packed + handed to Zenoh": round(p(loaded["service_ms"] - loaded["ingest_ms"]
                                                                    - loaded["flush_ms"], 50), 3)}}
+    floored = {}
+    if floor is not None:
+        fl_over, fl_ping = p(floor["overhead"], 50), p(floor["ping"], 50)
+        print(f"the service's skeleton ({p(floor['comp'], 50):.3f} ms of Python in place of update + plan): "
+              f"loop p50 {p(floor['lat'], 50):.3f} ms, ping p50 {fl_ping:.3f} ms, overhead p50 {fl_over:.3f} ms "
+              f"(x{fl_over / fl_ping:.2f} the ping); input -> worker {p(floor['ingest_ms'], 50):.3f}, "
+              f"journal tail {p(floor['flush_ms'] - floor['compute_ms'], 50):.3f}, target "
+              f"{p(floor['service_ms'] - floor['ingest_ms'] - floor['flush_ms'], 50):.3f} ms")
+        floored = {"floor_overhead_p50_ms": round(fl_over, 3), "floor_ping_p50_ms": round(fl_ping, 3),
+                   "floor_vs_ping": round(fl_over / fl_ping, 3), "floor_compute_ms": round(p(floor["comp"], 50), 3),
+                   "floor_parts_p50_ms": {
+                       "transport beyond the ping": round(p(floor["lat"] - floor["ping"] - floor["service_ms"], 50), 3),
+                       "input -> worker": round(p(floor["ingest_ms"], 50), 3),
+                       "journal tail": round(p(floor["flush_ms"] - floor["compute_ms"], 50), 3),
+                       "target packed + handed to Zenoh": round(p(floor["service_ms"] - floor["ingest_ms"]
+                                                                  - floor["flush_ms"], 50), 3)}}
     print(json.dumps({"loop_p50_ms": round(p(r["lat"], 50), 3), "loop_p99_ms": round(p(r["lat"], 99), 3),
                       "loop_max_ms": round(float(r["lat"].max()), 3), "ping_p50_ms": round(p(r["ping"], 50), 3),
                       "overhead_p50_ms": round(overhead, 3), "overhead_of_p50s_ms": round(of_p50s, 3),
@@ -298,7 +422,7 @@ def main() -> None:
                       "flush_minus_compute_p50_ms": round(p(r["flush_ms"] - r["compute_ms"], 50), 3),
                       "overhead_parts_p50_ms": {k: round(p(v, 50), 3) for k, v in parts.items()},
                       "loop_p50_by_graph_ms": by_graph, "overhead_vs_ping": round(overhead / p(r["ping"], 50), 3),
-                      **hogged, "load_avg": [round(x, 2) for x in os.getloadavg()],
+                      **hogged, **floored, "load_avg": [round(x, 2) for x in os.getloadavg()],
                       "steps": args.steps, "rate_hz": args.rate}))
 
 
