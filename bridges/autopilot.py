@@ -78,19 +78,36 @@ class RequestMessage:
 
 Command = SetMode | Arm | GoTo | RequestMessage
 
+_TARGET = M.MAVLink_set_position_target_local_ned_message
+#: the attributes pymavlink's constructor gives every GoTo's message (frame, type mask,
+#: zero velocity, acceleration and yaw, component 1, the unpacked header it never
+#: mutates): :func:`position_target` copies them in one call
+_TARGET_ATTRIBUTES = dict(vars(_TARGET(0, 0, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
+                                       0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0)))
+
+
+def position_target(vehicle: int, x: float, y: float, time_boot_ms: int = 0) -> Any:
+    """``GoTo(x, y, time_boot_ms)``'s SET_POSITION_TARGET_LOCAL_NED to ``vehicle``: the
+    message :func:`encode` gives, attribute for attribute, without running pymavlink's
+    constructor (the service sends one a step, on its loop's critical path)."""
+    msg = _TARGET.__new__(_TARGET)
+    attributes = msg.__dict__
+    attributes.update(_TARGET_ATTRIBUTES)
+    attributes["time_boot_ms"], attributes["target_system"] = int(time_boot_ms) & 0xFFFFFFFF, vehicle
+    attributes["x"], attributes["y"] = x, y
+    return msg
+
 
 def encode(mav: M.MAVLink, vehicle: int, cmd: Command) -> Any:
     """The pymavlink message for ``cmd`` addressed to ``vehicle`` (component 1)."""
+    if isinstance(cmd, GoTo):
+        return position_target(vehicle, cmd.x, cmd.y, cmd.time_boot_ms)
     if isinstance(cmd, SetMode):
         return mav.command_long_encode(vehicle, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                        cmd.mode, 0, 0, 0, 0, 0)
     if isinstance(cmd, Arm):
         return mav.command_long_encode(vehicle, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1 if cmd.arm else 0,
                                        0, 0, 0, 0, 0, 0)
-    if isinstance(cmd, GoTo):
-        return mav.set_position_target_local_ned_encode(int(cmd.time_boot_ms) & 0xFFFFFFFF, vehicle, 1,
-                                                        M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK, cmd.x, cmd.y,
-                                                        0.0, 0, 0, 0, 0, 0, 0, 0, 0)
     if isinstance(cmd, RequestMessage):
         return mav.command_long_encode(vehicle, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, cmd.msg_id, 0, 0, 0, 0, 0, 0)
     raise TypeError(f"not an autopilot command: {cmd!r}")

@@ -57,7 +57,6 @@ from robustloc.bridges.autopilot import (
     Attitude,
     CommandAck,
     GlobalOrigin,
-    GoTo,
     Heartbeat,
     LocalPosition,
     RequestMessage,
@@ -731,5 +730,5 @@ class VehicleControl:
         vs.target_wall = now
         self.counters["command.target_resent" if resend else "command.target"] += 1
         stamp = int(1000 * (vs.telemetry_time if vs.telemetry else 0.0))
-        self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, GoTo(x, y, stamp)))
+        self.out.send(vs.vehicle, autopilot.position_target(vs.vehicle, x, y, stamp))   # encode(GoTo(x, y, stamp))
         self.out.commands_sent()

@@ -104,3 +104,24 @@ def test_a_signed_target_through_a_link_is_pymavlinks_frame_and_verifies(zenoh_p
         assert [bytes(m.get_msgbuf()) for m in got] == sent
         assert [m.get_seq() for m in got] == [f[4] for f in sent]
         assert vehicle.stats["bad_signature"] == 0 and vehicle.stats["received"] == len(sent)
+
+
+def test_the_targets_message_is_pymavlinks_attribute_for_attribute():
+    """position_target copies the constant attributes instead of running pymavlink's
+    constructor: the same message (type, every attribute, the header's), the same frame."""
+    rng = np.random.default_rng(84)
+    mav, ref = new_mavlink(255, 190), new_mavlink(255, 190)
+    for _ in range(200):
+        vehicle, stamp = int(rng.integers(1, 256)), int(rng.integers(-2 ** 33, 2 ** 33))
+        x, y = (float(v) for v in rng.normal(0, 100, 2))
+        ours = autopilot.position_target(vehicle, x, y, stamp)
+        theirs = ref.set_position_target_local_ned_encode(stamp & 0xFFFFFFFF, vehicle, 1, M.MAV_FRAME_LOCAL_NED,
+                                                          autopilot.POSITION_ONLY_MASK, x, y, 0.0,
+                                                          0, 0, 0, 0, 0, 0, 0, 0)
+        assert type(ours) is type(theirs) and ours.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+        mine, other = dict(vars(ours)), dict(vars(theirs))
+        assert vars(mine.pop("_header")) == vars(other.pop("_header"))
+        assert mine == other
+        assert autopilot.encode(mav, vehicle, autopilot.GoTo(x, y, stamp)).to_dict() == theirs.to_dict()
+        assert bytes(ours.pack(mav)) == bytes(theirs.pack(ref))
+        mav.seq = ref.seq = (mav.seq + 1) % 256
