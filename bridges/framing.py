@@ -74,7 +74,7 @@ class FramePacker:
     unlike it, the message object is not changed (no ``get_msgbuf()`` afterwards).
     For message types without array fields (:func:`frame_packers`)."""
 
-    __slots__ = ("msgid", "_payload", "_fields", "_extra", "_crc")
+    __slots__ = ("_crc", "_extra", "_fields", "_payload", "msgid")
 
     def __init__(self, message_class: type, dialect: ModuleType) -> None:
         if any(message_class.array_lengths):

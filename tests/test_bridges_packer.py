@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
 
 from robustloc.bridges import autopilot
 from robustloc.bridges.framing import FramePacker, frame_packers, new_mavlink
 from robustloc.bridges.mavlink_link import FAST_PACKED, MavlinkLink
 from robustloc.bridges.signing import SigningConfig, generate_key_file, load_key
 from robustloc.errors import ConfigError
-from pymavlink.dialects.v20 import ardupilotmega as M
 
 TYPES = ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG", "HEARTBEAT")
 
