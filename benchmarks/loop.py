@@ -29,6 +29,10 @@ one CPU-hog process (a pure-Python busy loop, one of the machine's CPUs' worth):
 ``overhead_p50_ms_loaded`` and ``ping_p50_ms_loaded``, with the ratios of both runs'
 overhead to their ping (``overhead_vs_ping``, ``overhead_vs_ping_loaded``).
 
+``--target-cold N`` only times the target's message and frame, the service's way
+(:func:`~robustloc.bridges.autopilot.position_target` and the link's packer) against
+pymavlink's, each the first call after 45 ms asleep (:func:`target_cold`).
+
 ``--floor`` adds a run of the same loop against the service's *skeleton* (:func:`skeleton`,
 its own process, started as ``loop.py --skeleton ENDPOINT JOURNAL``): the service's
 structure without its logic. Its Zenoh session, bearing subscriber and MAVLink link are
@@ -243,6 +247,36 @@ def skeleton(endpoint: str, journal_path: str, compute_ms: float, prefix: str = 
     session.close()
 
 
+def target_cold(rounds: int, pause: float = 0.045) -> dict:
+    """The target's message and frame as the service makes them (autopilot.position_target,
+    the link's FramePacker) and as pymavlink does (``set_position_target_local_ned_encode``
+    and ``msg.pack``), each the first call after ``pause`` s asleep like a 20 Hz step,
+    alternating round by round; medians in us, and whether the frames were the same."""
+    from pymavlink.dialects.v20 import ardupilotmega as dialect
+
+    from robustloc.bridges import autopilot
+    from robustloc.bridges.framing import frame_packers
+
+    packer = frame_packers(dialect, ("SET_POSITION_TARGET_LOCAL_NED",))[autopilot._TARGET]
+    ours, theirs = new_mavlink(255, 190), new_mavlink(255, 190)
+    times: dict[str, list[float]] = {"service": [], "pymavlink": []}
+    same = True
+    for k in range(2 * rounds):
+        x, y, stamp = 0.01 * k, 1.0 - 0.01 * k, 100 * k
+        time.sleep(pause)
+        t0 = time.perf_counter()
+        if k % 2:
+            frame = bytes(theirs.set_position_target_local_ned_encode(
+                stamp, 1, 1, 1, 3580, x, y, 0.0, 0, 0, 0, 0, 0, 0, 0, 0).pack(theirs))
+            times["pymavlink"].append(time.perf_counter() - t0)
+            same = same and frame == packer.pack_message(autopilot.position_target(1, x, y, stamp), ours)
+        else:
+            packer.pack_message(autopilot.position_target(1, x, y, stamp), ours)
+            times["service"].append(time.perf_counter() - t0)
+    return {f"target_{k}_cold_us": round(1e6 * float(np.median(v)), 1) for k, v in times.items()} | {
+        "target_frames_same": same}
+
+
 def run(steps: int, rate: float, warmup: int, lag: int | None = None, floor_ms: float | None = None) -> dict:
     """Service (or, with ``floor_ms``, its skeleton computing that long) and echo peer in
     their own processes; the vehicle side here."""
@@ -328,9 +362,15 @@ def main() -> None:
     ap.add_argument("--floor-compute", type=float, default=None, metavar="MS",
                     help="the skeleton's Python in place of update + plan (default: the service run's p50)")
     ap.add_argument("--skeleton", nargs=2, metavar=("ENDPOINT", "JOURNAL"), help=argparse.SUPPRESS)
+    ap.add_argument("--target-cold", type=int, default=0, metavar="N",
+                    help="only time the target's message + frame, the service's way against pymavlink's, "
+                         "each after 45 ms asleep, N rounds")
     args = ap.parse_args()
     if args.skeleton:
         skeleton(*args.skeleton, compute_ms=args.floor_compute)
+        return
+    if args.target_cold:
+        print(json.dumps(target_cold(args.target_cold) | {"load_avg": [round(x, 2) for x in os.getloadavg()]}))
         return
     r = run(args.steps, args.rate, args.warmup, args.lag)
     loaded = None
