@@ -43,7 +43,9 @@ CPU), runs ``--floor-compute`` ms of Python in place of the update and the plan,
 until the rows are durable and sends the target through the link (the service's
 packer), then yields as the service does. Its overhead (``floor_overhead_p50_ms``,
 ``floor_vs_ping``) is what this design costs beyond the ping on this machine at this
-moment with no service logic at all.
+moment with no service logic at all; ``--floor-no-journal`` also runs it without the
+journal (``floor_no_journal_overhead_p50_ms``): what the durable write before the target
+costs.
 """
 
 from __future__ import annotations
@@ -166,8 +168,10 @@ with zenoh.open(conf) as s:
 """
 
 
-def skeleton(endpoint: str, journal_path: str, compute_ms: float, prefix: str = "robustloc") -> None:
-    """The service's structure without its logic (see the module docstring), until stdin closes."""
+def skeleton(endpoint: str, journal_path: str, compute_ms: float, prefix: str = "robustloc",
+             durable: bool = True) -> None:
+    """The service's structure without its logic (see the module docstring), until stdin
+    closes; ``durable=False``: without the journal (nothing is written before the target)."""
     import zenoh.ext
 
     from robustloc.bridges import autopilot
@@ -176,7 +180,7 @@ def skeleton(endpoint: str, journal_path: str, compute_ms: float, prefix: str = 
 
     sys.setswitchinterval(SWITCH_INTERVAL)
     session = open_session(ZenohSettings(listen=(endpoint,)))
-    journal = Journal(journal_path)
+    journal = Journal(journal_path) if durable else None
     link = MavlinkLink(session, 1, side="gcs", prefix=prefix, source_system=255, source_component=190, inline=True,
                        recv_queue=False)
     inbox: queue.Queue = queue.Queue(maxsize=4096)
@@ -216,13 +220,14 @@ def skeleton(endpoint: str, journal_path: str, compute_ms: float, prefix: str = 
             t0 = time.perf_counter()
             b = Bearing.from_bytes(item[1])
             count[0] += 1
-            durable = journal.append_many_async([("bearing", 1, {"azimuth": b.azimuth, "time": b.time}),
-                                                 ("update", None, {"bearings": 1})])
+            written = None if journal is None else journal.append_many_async(
+                [("bearing", 1, {"azimuth": b.azimuth, "time": b.time}), ("update", None, {"bearings": 1})])
             t1 = time.perf_counter()
             while time.perf_counter() < t1 + compute_ms / 1e3:   # in place of the update and the plan
                 pass
             t2 = time.perf_counter()
-            durable.result()
+            if written is not None:
+                written.result()
             t3 = time.perf_counter()
             y += 0.01
             target(x, y, int(1000 * b.time))
@@ -231,7 +236,8 @@ def skeleton(endpoint: str, journal_path: str, compute_ms: float, prefix: str = 
             est_pub.put(Estimate(step=count[0], time=time.time(), source=None, source_cov=None, poses={},
                                  observable=False, reason="skeleton",
                                  timings={"update_ms": ms(t1, t2), "plan_ms": 0.0, "ingest_ms": ms(received, t0),
-                                          "journal_ms": journal.last_write_ms, "compute_ms": ms(t1, t2),
+                                          **({} if journal is None else {"journal_ms": journal.last_write_ms}),
+                                          "compute_ms": ms(t1, t2),
                                           "flush_ms": ms(t0, t3), "service_ms": ms(received, t4)}).to_bytes())
 
     worker = threading.Thread(target=work, daemon=True)
@@ -243,7 +249,8 @@ def skeleton(endpoint: str, journal_path: str, compute_ms: float, prefix: str = 
     for entity in (sub, state, est_pub):
         entity.undeclare()
     link.close()
-    journal.close()
+    if journal is not None:
+        journal.close()
     session.close()
 
 
@@ -277,9 +284,10 @@ def target_cold(rounds: int, pause: float = 0.045) -> dict:
         "target_frames_same": same}
 
 
-def run(steps: int, rate: float, warmup: int, lag: int | None = None, floor_ms: float | None = None) -> dict:
-    """Service (or, with ``floor_ms``, its skeleton computing that long) and echo peer in
-    their own processes; the vehicle side here."""
+def run(steps: int, rate: float, warmup: int, lag: int | None = None, floor_ms: float | None = None,
+        durable: bool = True) -> dict:
+    """Service (or, with ``floor_ms``, its skeleton computing that long; ``durable``: with
+    its journal) and echo peer in their own processes; the vehicle side here."""
     svc_ep, echo_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     tmp = Path(tempfile.mkdtemp(prefix="robustloc-loop-"))
     if floor_ms is None:
@@ -287,6 +295,7 @@ def run(steps: int, rate: float, warmup: int, lag: int | None = None, floor_ms: 
                "--criterion", "posterior-d", "--zenoh-listen", svc_ep] + ([] if lag is None else ["--lag", str(lag)])
     else:
         cmd = [sys.executable, __file__, "--skeleton", svc_ep, str(tmp / "journal.db"), "--floor-compute", str(floor_ms)]
+        cmd += [] if durable else ["--skeleton-no-journal"]
     service = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     echo = subprocess.Popen([sys.executable, "-c", ECHO, echo_ep], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             text=True)
@@ -361,13 +370,16 @@ def main() -> None:
     ap.add_argument("--floor", action="store_true", help="then run the loop against the service's skeleton")
     ap.add_argument("--floor-compute", type=float, default=None, metavar="MS",
                     help="the skeleton's Python in place of update + plan (default: the service run's p50)")
+    ap.add_argument("--floor-no-journal", action="store_true",
+                    help="with --floor: also run the skeleton without its journal (the cost of durability)")
     ap.add_argument("--skeleton", nargs=2, metavar=("ENDPOINT", "JOURNAL"), help=argparse.SUPPRESS)
+    ap.add_argument("--skeleton-no-journal", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--target-cold", type=int, default=0, metavar="N",
                     help="only time the target's message + frame, the service's way against pymavlink's, "
                          "each after 45 ms asleep, N rounds")
     args = ap.parse_args()
     if args.skeleton:
-        skeleton(*args.skeleton, compute_ms=args.floor_compute)
+        skeleton(*args.skeleton, compute_ms=args.floor_compute, durable=not args.skeleton_no_journal)
         return
     if args.target_cold:
         print(json.dumps(target_cold(args.target_cold) | {"load_avg": [round(x, 2) for x in os.getloadavg()]}))
@@ -382,10 +394,12 @@ def main() -> None:
             hog.kill()
             hog.wait()
     p = r["p"]
-    floor = None
+    floor = bare = None
     if args.floor:
-        floor = run(args.steps, args.rate, args.warmup,
-                    floor_ms=args.floor_compute if args.floor_compute is not None else p(r["comp"], 50))
+        floor_ms = args.floor_compute if args.floor_compute is not None else p(r["comp"], 50)
+        floor = run(args.steps, args.rate, args.warmup, floor_ms=floor_ms)
+        if args.floor_no_journal:
+            bare = run(args.steps, args.rate, args.warmup, floor_ms=floor_ms, durable=False)
     print(f"machine: {platform.machine()} python {platform.python_version()}; {args.steps} steps at "
           f"{args.rate:g} Hz after {args.warmup} warm-up steps, a ping half a period after each; "
           f"graph ended with {r['bearings']} bearings; {r['paired']} steps paired with the service's timings")
@@ -453,6 +467,13 @@ def main() -> None:
                        "journal tail": round(p(floor["flush_ms"] - floor["compute_ms"], 50), 3),
                        "target packed + handed to Zenoh": round(p(floor["service_ms"] - floor["ingest_ms"]
                                                                   - floor["flush_ms"], 50), 3)}}
+    if bare is not None:
+        bare_over, bare_ping = p(bare["overhead"], 50), p(bare["ping"], 50)
+        print(f"the skeleton without its journal: overhead p50 {bare_over:.3f} ms, ping p50 {bare_ping:.3f} ms "
+              f"(x{bare_over / bare_ping:.2f})")
+        floored |= {"floor_no_journal_overhead_p50_ms": round(bare_over, 3),
+                    "floor_no_journal_ping_p50_ms": round(bare_ping, 3),
+                    "floor_no_journal_vs_ping": round(bare_over / bare_ping, 3)}
     print(json.dumps({"loop_p50_ms": round(p(r["lat"], 50), 3), "loop_p99_ms": round(p(r["lat"], 99), 3),
                       "loop_max_ms": round(float(r["lat"].max()), 3), "ping_p50_ms": round(p(r["ping"], 50), 3),
                       "overhead_p50_ms": round(overhead, 3), "overhead_of_p50s_ms": round(of_p50s, 3),
