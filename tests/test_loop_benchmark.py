@@ -13,7 +13,7 @@ LOOP = Path(__file__).resolve().parents[1] / "benchmarks" / "loop.py"
 
 
 def _figures(*args: str) -> dict:
-    p = subprocess.run([sys.executable, str(LOOP), *args], capture_output=True, text=True, timeout=600)
+    p = subprocess.run([sys.executable, str(LOOP), *args], capture_output=True, text=True, timeout=600, check=False)
     assert p.returncode == 0, p.stderr[-2000:]
     return json.loads(p.stdout.strip().splitlines()[-1])
 
