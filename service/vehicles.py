@@ -58,7 +58,6 @@ from robustloc.bridges.autopilot import (
     Attitude,
     CommandAck,
     GlobalOrigin,
-    GoTo,
     Heartbeat,
     LocalPosition,
     MissionAck,
@@ -828,5 +827,5 @@ class VehicleControl:
         self.counters["command.target_resent" if resend else "command.target"] += 1
         stamp = int(1000 * (vs.telemetry_time if vs.telemetry else 0.0))
         vs.expect_target(x, y, now)
-        self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, GoTo(x, y, stamp)))
+        self.out.send(vs.vehicle, autopilot.position_target(vs.vehicle, x, y, stamp))   # encode(GoTo(x, y, stamp))
         self.out.commands_sent()
