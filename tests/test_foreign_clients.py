@@ -29,6 +29,17 @@ from robustloc.sim.sitl import SitlConfig, SitlVehicle
 STANDS = 3.0   # s an operator's choice must stand: three of the service's command retries
 
 
+def registered_vehicle(session, svc: Service) -> MavlinkLink:
+    """Vehicle 1 over ``session`` (pymavlink codec): one heartbeat (GUIDED, armed) and two
+    positions, until the service has registered it; its link."""
+    link = MavlinkLink(session, 1, side="vehicle", source_system=1, source_component=1)
+    link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
+    link.send(link.mav.local_position_ned_encode(1000, 0.0, -0.5, 0, 0, 0, 0))
+    link.send(link.mav.local_position_ned_encode(2000, 0.0, -0.5, 0, 0, 0, 0))
+    assert wait_until(lambda: svc.core.vehicles[1].registered, 10)
+    return link
+
+
 class PrearmFailingRover:
     """A vehicle over real Zenoh (pymavlink codec) that boots through INITIALISING to MANUAL,
     obeys DO_SET_MODE once initialised and refuses to arm (an ArduPilot whose pre-arm checks fail), with a
@@ -335,11 +346,7 @@ def test_a_flood_of_refused_bearings_is_cheap_counted_exactly_and_each_reason_sh
     n = 3000
     try:
         with Service(config, session=pair.a) as svc:
-            link = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
-            link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
-            link.send(link.mav.local_position_ned_encode(1000, 0.0, -0.5, 0, 0, 0, 0))
-            link.send(link.mav.local_position_ned_encode(2000, 0.0, -0.5, 0, 0, 0, 0))
-            assert wait_until(lambda: svc.core.vehicles[1].registered, 10)
+            link = registered_vehicle(pair.b, svc)
             sensor = zenoh.open(zenoh_config(connect=(pair.endpoint,)))
             assert wait_until(lambda: list(sensor.info.peers_zid()), 10)
             pub = sensor.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -383,11 +390,7 @@ def test_only_the_canonical_bearing_key_is_a_vehicles_key(tmp_path):
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0)
     try:
         with Service(config, session=pair.a) as svc:
-            link = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
-            link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
-            link.send(link.mav.local_position_ned_encode(1000, 0.0, -0.5, 0, 0, 0, 0))
-            link.send(link.mav.local_position_ned_encode(2000, 0.0, -0.5, 0, 0, 0, 0))
-            assert wait_until(lambda: svc.core.vehicles[1].registered, 10)
+            link = registered_vehicle(pair.b, svc)
             odd = ["robustloc/01/bearing", "robustloc/+1/bearing", "robustloc/ 1/bearing", "robustloc/1.0/bearing"]
             for i, key in enumerate(odd):
                 pair.b.put(key, Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world", sigma=0.1,

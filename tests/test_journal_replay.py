@@ -39,6 +39,24 @@ def robustloc(*args: str, cwd: Path) -> subprocess.CompletedProcess:
                           timeout=TIMEOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
 
+def serve_started_then_stopped(*args: str) -> tuple[int, str, str, str]:
+    """``robustloc serve ARGS`` (a free loopback port): its start line once it runs, then
+    SIGTERM; (exit status, the start line, the rest of stdout, stderr)."""
+    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", *args,
+                             "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        line = proc.stdout.readline()   # the start line, once the service runs
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return proc.returncode, line, out, err
+
+
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory) -> Path:
     """A demo's folder: ``s.toml`` (bearings +-5 deg) and ``out/journal.db`` of 25 steps."""
@@ -155,20 +173,10 @@ def test_serve_on_a_journal_warns_for_each_flag_it_overrides_and_starts_with_the
     """A restart asking for another criterion and lag, its --scenario file gone since."""
     path, scenario, _live = _recorded_journal(tmp_path)
     scenario.rename(tmp_path / "moved.toml")   # --scenario names a file gone: the journal kept its contents
-    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--vehicle", "1", "--journal", str(path),
-                             "--criterion", "posterior-d", "--lag", "20", "--scenario", str(scenario),
-                             "--candidates", "36", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    try:
-        line = proc.stdout.readline()   # the start line, once the service runs
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=TIMEOUT)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, err
+    code, line, out, err = serve_started_then_stopped("--vehicle", "1", "--journal", str(path), "--criterion",
+                                                      "posterior-d",
+                                                      "--lag", "20", "--scenario", str(scenario), "--candidates", "36")
+    assert code == 0, err
     assert "criterion lookahead-d" in line and "lag 10" in line and "estimator graph" in line, line
     warnings = [w for w in err.splitlines() if w.startswith("robustloc serve: warning:")]
     assert len(warnings) == 3, err
@@ -241,19 +249,8 @@ def test_a_restart_that_leaves_out_a_vehicle_of_the_journal_is_refused_one_that_
     assert "--vehicle 1 --vehicle 2" in err[0] and "Traceback" not in only2.stderr, err
     with Journal(path) as journal:
         assert len(list(journal.events())) == events
-    proc = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--vehicle", "1", "--vehicle", "2",
-                             "--journal", str(path), "--scenario", str(scenario), "--candidates", "36",
-                             "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    try:
-        line = proc.stdout.readline()
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=TIMEOUT)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0 and "vehicles [1, 2]" in line, err
+    code, line, _out, err = serve_started_then_stopped("--vehicle", "1", "--vehicle", "2", "--journal", str(path),
+                                                       "--scenario", str(scenario), "--candidates", "36")
+    assert code == 0 and "vehicles [1, 2]" in line, err
     joined = [w for w in err.splitlines() if "join it" in w]
     assert len(joined) == 1 and "vehicles [1]" in joined[0] and "vehicles [2] join it" in joined[0], err
