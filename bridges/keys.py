@@ -58,7 +58,8 @@ def bearing_vehicle(prefix: str, key: str) -> int:
     and a vehicle (canonical decimal 1..255, no sign, space or leading zero), so a key an
     access-control rule on ``<prefix>/<vehicle>/bearing`` does not match is no vehicle's."""
     chunk = key[len(prefix) + 1:-len("/bearing")]
-    if chunk.isascii() and chunk.isdigit() and 1 <= int(chunk) <= 255 and key == bearing(prefix, int(chunk)):
+    if len(chunk) <= 3 and chunk.isascii() and chunk.isdigit() and 1 <= int(chunk) <= 255 \
+            and key == bearing(prefix, int(chunk)):
         return int(chunk)
     raise InputError(f"bearing on {key[:80]!r}: not a vehicle's bearing key "
                      f"(expected {check_prefix(prefix)}/<vehicle 1..255>/bearing)")

@@ -240,7 +240,8 @@ class ServiceApi:
             "estimate": None if snap is None else {
                 "step": snap.step, "observable": snap.observable, "reason": snap.reason,
                 "source": None if snap.source is None else [float(c) for c in snap.source],
-                "source_cov": None if snap.source_cov is None else np.asarray(snap.source_cov).tolist(),
+                "source_cov": (np.asarray(snap.source_cov).tolist() if snap.source_cov is not None
+                               and np.all(np.isfinite(snap.source_cov)) else None),   # unknown: null, as published
                 "bearings": snap.bearings},
             "plans": {v: p.to_dict() for v, p in self.last_plan.items()},
             "counters": dict(self.counters),

@@ -532,10 +532,15 @@ class Service:
 
     def _pump_bearings(self, subscriber) -> None:
         """Move bearings from the subscriber's channel to the worker's queue until it is
-        undeclared (its channel then ends)."""
+        undeclared (its channel then ends). A sample it cannot read is one counted refusal:
+        whatever a peer sends, the pump goes on (it alone feeds the worker bearings)."""
         try:
             for sample in subscriber.handler:
-                self._on_bearing(sample)
+                try:
+                    self._on_bearing(sample)
+                except Exception as exc:  # noqa: BLE001 - foreign input: refused, never the pump's end
+                    self._enqueue(("refused", "bearing", f"unreadable bearing sample: {type(exc).__name__}: "
+                                                         f"{str(exc)[:120]}"))
         except zenoh.ZError:
             pass
 

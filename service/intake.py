@@ -23,7 +23,8 @@ from robustloc.service.vehicles import Link, Mission, Phase, VehicleState, beari
 
 FUTURE_TOLERANCE = 5.0  # s a bearing may lead the vehicle's newest telemetry before it is refused
 HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
-HOLD_LEAD = 0.1         # s a bearing may still lead the newest telemetry at HOLD_TIMEOUT and be staged
+HOLD_LEAD = 0.1         # s a bearing may lead the newest telemetry by, beyond one telemetry period, when it is judged
+UNKNOWN_TELEMETRY_PERIOD = 1.0   # s assumed between telemetry samples until two have come
 MAX_EARLY = 256         # bearings kept per vehicle before its first position
 MIN_MOVE = 1e-3         # fraction of a step below which telemetry jitter is not a move (no odometry)
 MAX_PAYLOAD = 64 * 1024  # bytes of a bearing or request payload; larger ones are refused unparsed
@@ -158,20 +159,25 @@ class BearingIntake:
         if not vs.held or not vs.telemetry:   # no live telemetry yet: nothing to attach a pose to
             return
         keep = []
+        # a vehicle's telemetry comes every `period` s (its own clock): a bearing may lead the
+        # newest sample by up to that and wait up to twice it for the next; nothing is judged
+        # while the service is behind on its input (the releasing sample may be queued)
+        period = vs.telemetry_period() or UNKNOWN_TELEMETRY_PERIOD
+        wait, allowed = max(HOLD_TIMEOUT, 2.0 * period), HOLD_LEAD + period
         for wall, b in sorted(vs.held, key=lambda wb: wb[1].time):
             if b.time <= vs.telemetry_time + 1e-9 or force:
                 self._stage(vs, b)
-            elif now - wall > HOLD_TIMEOUT:
+            elif now - wall > wait and not self.input_behind:
                 # still ahead of the telemetry: staged, it would put the vehicle's newest pose
                 # (the association point of every sensor of the vehicle) at a time no sample
                 # has reached, so its other bearings would go onto that stale pose or be refused
-                # as out of order; only a lead within HOLD_LEAD (clock jitter) is staged
+                # as out of order; only a lead within a telemetry period (+ HOLD_LEAD of jitter)
                 lead = b.time - vs.telemetry_time
-                if lead > HOLD_LEAD:
+                if lead > allowed:
                     self.counters["bearing.ahead_of_telemetry"] += 1
                     self.reject("bearing", f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp still "
-                                           f"{_seconds(lead)} s ahead of its telemetry after {HOLD_TIMEOUT} s "
-                                           f"(> {HOLD_LEAD} s): refused")
+                                           f"{_seconds(lead)} s ahead of its telemetry after {_seconds(wait)} s "
+                                           f"(> {_seconds(allowed)} s, its telemetry period + {HOLD_LEAD} s): refused")
                 else:
                     self._stage(vs, b)
             else:

@@ -25,6 +25,7 @@ from robustloc.bridges.messages import Plan
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
 from robustloc.graphs.mission import MissionModel
+from robustloc.graphs.records import BEARING_STD_MAX
 from robustloc.service.config import ESTIMATOR_KEYS, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.journal import JournalEvent
 from robustloc.service.vehicles import Control, Mission, Phase, VehicleState, bearing_key
@@ -61,7 +62,9 @@ def apply_event(est, ev: JournalEvent | tuple[str, dict]):
     elif kind == "odometry":
         est.add_odometry(int(p["vehicle"]), tuple(p["displacement"]), float(p["heading"]))
     elif kind == "bearing":
-        est.add_bearing(int(p["vehicle"]), float(p["azimuth"]), frame=p["frame"], sigma=float(p["sigma"]),
+        # a journal written before the model's cap may hold wider bearings: taken at the cap, not lost
+        sigma = min(float(p["sigma"]), BEARING_STD_MAX)
+        est.add_bearing(int(p["vehicle"]), float(p["azimuth"]), frame=p["frame"], sigma=sigma,
                         pose_index=int(p["pose_index"]))
     elif kind == "update":
         return est.update()

@@ -288,6 +288,16 @@ class VehicleState:
         hit = self.accepted.get(hash(key))
         return None if hit is None else hit[1]
 
+    def telemetry_period(self) -> float:
+        """s (vehicle clock) between its telemetry samples: the median of the last 8
+        intervals; 0 with fewer than two samples."""
+        n = len(self.telemetry)
+        if n < 2:
+            return 0.0
+        times = [self.telemetry[i][0] for i in range(max(0, n - 9), n)]
+        gaps = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
+        return gaps[len(gaps) // 2] if gaps else 0.0
+
     @property
     def telemetry_time(self) -> float:
         return self.telemetry[-1][0] if self.telemetry else -math.inf
@@ -430,7 +440,7 @@ class VehicleControl:
         (at the start, after a resume) whatever the vehicle had, for ``heartbeat_timeout`` s
         after the first was sent. Judged only while the service drives it in GUIDED and has
         sent it a target; a geodetic report waits for the vehicle's EKF origin."""
-        if not self._commanding(vs) or vs.mode != GUIDED or not vs.own_targets:
+        if not self.config.target_reports or not self._commanding(vs) or vs.mode != GUIDED or not vs.own_targets:
             return
         if rt.geodetic:
             if vs.origin is None:

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 
+import numpy as np
 import zenoh
 import zenoh.ext
 from conftest import free_port, wait_until, zenoh_config
@@ -63,7 +64,11 @@ def test_get_returns_each_queryable_under_its_own_key_and_the_latest_estimate_an
         m.close()
     assert sorted(service) == SERVICE_KEYS
     assert json.loads(service[keys.service_queryable("robustloc", "health")])["status"] in ("ok", "degraded")
-    assert json.loads(service[keys.service_queryable("robustloc", "state")])["mission"]["state"] == "completed"
+    def strict(name):   # Infinity and NaN are not JSON: a strict client refuses the whole reply
+        raise ValueError(f"not JSON: {name}")
+
+    state = json.loads(service[keys.service_queryable("robustloc", "state")], parse_constant=strict)
+    assert state["mission"]["state"] == "completed"
     assert "criterion" in json.loads(service[keys.service_queryable("robustloc", "config")])
     assert json.loads(service[keys.service_queryable("robustloc", "mission")])["mission"]["state"] == "completed"
     assert set(SERVICE_KEYS) | {keys.estimate("robustloc"), keys.plan("robustloc")} <= set(everything)
@@ -145,3 +150,38 @@ def test_a_payload_without_a_command_and_a_payload_to_a_read_are_refused_and_cha
     finally:
         pair.b.close()
         pair.a.close()
+
+
+def test_state_says_null_for_a_covariance_not_yet_known(tmp_path):
+    """Before the source enters, the estimator's covariance is unknown (infinite) until its
+    range is bounded: ``service/state`` says null, as ``estimate`` does, not ``Infinity``
+    (which no strict JSON parser reads). A far source seen along a straight track."""
+    import math
+
+    from test_policy import Outputs, _mav, _wire
+
+    from robustloc.bridges.messages import Bearing
+    from robustloc.service.config import ServiceConfig
+    from robustloc.service.core import ServiceCore
+    from robustloc.service.journal import Journal
+
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    with Journal(config.journal) as journal:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+        mav = _mav(1)
+        for k in range(40):
+            t, x = 1.0 + 0.5 * k, 0.5 * k
+            core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(1000 * t), x, 0.0, 0, 0, 0, 0)),
+                                10.0 + k)
+            core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=math.atan2(100.0, 100.0 - x),
+                                                   frame="world", sigma=0.5, seq=k + 1).to_bytes(), 10.0 + k)
+            core.flush(10.0 + k)
+        assert not core.snapshot.observable and core.snapshot.source is not None
+        assert not np.all(np.isfinite(core.snapshot.source_cov))   # the case under test
+        text = json.dumps(core.state())
+
+    def strict(name):
+        raise ValueError(f"not JSON: {name}")
+
+    estimate = json.loads(text, parse_constant=strict)["estimate"]
+    assert estimate["source_cov"] is None and estimate["source"] is not None

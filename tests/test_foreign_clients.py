@@ -391,7 +391,9 @@ def test_only_the_canonical_bearing_key_is_a_vehicles_key(tmp_path):
     try:
         with Service(config, session=pair.a) as svc:
             link = registered_vehicle(pair.b, svc)
-            odd = ["robustloc/01/bearing", "robustloc/+1/bearing", "robustloc/ 1/bearing", "robustloc/1.0/bearing"]
+            # the last: more digits than int() converts (it raised in the pump, which then delivered nothing more)
+            odd = ["robustloc/01/bearing", "robustloc/+1/bearing", "robustloc/ 1/bearing", "robustloc/1.0/bearing",
+                   "robustloc/" + "1" * 5000 + "/bearing"]
             for i, key in enumerate(odd):
                 pair.b.put(key, Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world", sigma=0.1,
                                         seq=i).to_bytes())
@@ -400,11 +402,12 @@ def test_only_the_canonical_bearing_key_is_a_vehicles_key(tmp_path):
             pair.b.put(keys.bearing("robustloc", 1), Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world",
                                                              sigma=0.1, seq=10).to_bytes())
             state_key = keys.service_queryable("robustloc", "state")
-            assert wait_until(lambda: query_json(pair.b, state_key)["counters"].get("rejected.bearing") == 5 and
+            assert wait_until(lambda: query_json(pair.b, state_key)["counters"].get("rejected.bearing") == 6 and
                               query_json(pair.b, state_key)["counters"].get("bearing.accepted") == 1, 20)
             reasons = [r["reason"] for r in list(svc.core.rejections)]
             for key in odd:
-                assert any(r.startswith(f"bearing on {key!r}: not a vehicle's bearing key") for r in reasons), key
+                assert any(r.startswith(f"bearing on {key[:80]!r}: not a vehicle's bearing key") for r in reasons), key
+            assert all(p.is_alive() for p in svc._pumps)
             assert "vehicle 2 published on vehicle 1's key" in reasons
             assert not any("unknown vehicle" in r for r in reasons)
             assert [e.payload["seq"] for e in svc.journal.events(("bearing",))] == [10]

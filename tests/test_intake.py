@@ -4,6 +4,7 @@ and the SITL's idempotent re-sent target (a restarted service's re-send is no ne
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from test_policy import Outputs, _mav, _wire
 
 from robustloc.bridges.messages import Bearing
@@ -263,3 +264,37 @@ def test_a_bearing_still_ahead_of_the_telemetry_at_its_hold_timeout_moves_no_pos
         assert max(core.vehicles[1].pose_times.array) < 2.6      # no pose at the future time
     finally:
         journal.close()
+
+
+@pytest.mark.parametrize("hz", [1.0, 2.0, 10.0])
+def test_bearings_are_not_refused_for_leading_slow_telemetry(tmp_path, hz):
+    """A vehicle reporting its position at ``hz`` (as a real Rover's stream rate may be) and a
+    goniometer at 10 Hz: a bearing taken after the newest sample leads it by up to one
+    telemetry period and waits for the next sample; none is refused as ahead of the
+    telemetry, whatever the rate (with the fixed 0.1 s lead, 65 of 187 were at 1 Hz)."""
+    rng = np.random.default_rng(0)
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    with Journal(config.journal) as journal:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 0.0)
+        mav = _mav(1)
+        events, t, seq = [], 1.0, 0
+        while t < 20.0:   # telemetry stamped t, arriving 20 +- 15 ms later
+            events.append((t + 0.02 + rng.uniform(-0.015, 0.015), "position", t))
+            t += 1.0 / hz
+        t = 1.3
+        while t < 20.0:   # bearings at 10 Hz, arriving 20 ms later
+            seq += 1
+            events.append((t + 0.02, "bearing", t, seq))
+            t += 0.1
+        events += [(0.05 * k, "tick") for k in range(420)]
+        for ev in sorted(events, key=lambda e: e[0]):
+            if ev[1] == "position":
+                msg = mav.local_position_ned_encode(int(round(1000 * ev[2])), 0.01 * ev[2], 0.0, 0, 0, 0, 0)
+                core.handle_mavlink(1, _wire(mav, msg), ev[0])
+            elif ev[1] == "bearing":
+                core.handle_bearing_payload(1, Bearing(vehicle=1, time=ev[2], azimuth=0.5, frame="world", sigma=0.1,
+                                                       seq=ev[3]).to_bytes(), ev[0])
+            else:
+                core.tick(ev[0])
+        assert core.counters["bearing.ahead_of_telemetry"] == 0
+        assert core.counters["bearing.held"] > 0   # the case under test: bearings led the telemetry

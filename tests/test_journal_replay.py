@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 from conftest import free_port, wait_until
 
+from robustloc.errors import InputError
 from robustloc.scenario_files import load_mission
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
@@ -254,3 +255,20 @@ def test_a_restart_that_leaves_out_a_vehicle_of_the_journal_is_refused_one_that_
     assert code == 0 and "vehicles [1, 2]" in line, err
     joined = [w for w in err.splitlines() if "join it" in w]
     assert len(joined) == 1 and "vehicles [1]" in joined[0] and "vehicles [2] join it" in joined[0], err
+
+
+def test_a_bearing_journaled_wider_than_the_models_cap_is_replayed_at_the_cap_not_lost():
+    """Journals written before the bearing std cap (BEARING_STD_MAX) may hold wider bearings:
+    replay takes them at the cap; a NaN sigma is still refused as before."""
+    from robustloc.graphs.estimator import GraphEstimator
+    from robustloc.graphs.records import BEARING_STD_MAX
+    from robustloc.service.recovery import apply_event
+
+    est = GraphEstimator()
+    apply_event(est, ("vehicle", {"vehicle": 1, "start": [0.0, 0.0, 0.0]}))
+    apply_event(est, ("bearing", {"vehicle": 1, "azimuth": 0.5, "frame": "world", "sigma": 1.0, "pose_index": 0}))
+    assert len(est.bearings) == 1 and est.bearings[0].sigma == BEARING_STD_MAX
+    with pytest.raises(InputError):
+        apply_event(est, ("bearing", {"vehicle": 1, "azimuth": 0.6, "frame": "world", "sigma": float("nan"),
+                                      "pose_index": 0}))
+    assert len(est.bearings) == 1

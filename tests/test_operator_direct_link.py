@@ -142,3 +142,35 @@ def test_a_mission_upload_from_a_station_is_not_a_takeover_but_an_unasked_item_i
         assert vs.control == "paused-by-operator" and "system 255" in vs.control_reason
     finally:
         rig.journal.close()
+
+
+def test_with_target_reports_off_a_reported_destination_is_no_takeover_but_a_guided_waypoint_still_is(tmp_path):
+    """``target_reports = false`` (a Rover with object avoidance reports its detour point):
+    an unacknowledged position target over the station's own link no longer pauses the
+    vehicle (the control against the test above), a guided waypoint's MISSION_ACK still does."""
+    port = free_port("udp")
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=0, candidates=36, journal=str(tmp_path / "j.db"),
+                           arrival_timeout=1.0, target_reports=False)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=7, lockstep=False,
+                                                         udp=(f"udpout:127.0.0.1:{port}",)), session=pair.b)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            assert gcs.wait_heartbeat(timeout=10)
+            vs = svc.core.vehicles[1]
+            assert wait_until(lambda: vs.steps >= 3, 30), "the mission did not start"
+            here = sitl.state().believed
+            goal = (here[0] + 0.5, here[1])
+            for _ in range(3):
+                _send_goto(gcs, "local", goal, sitl.rover.origin)
+                assert not wait_until(lambda: vs.control == "paused-by-operator", 1.0), vs.control_reason
+            deadline = time.monotonic() + 15
+            while vs.control != "paused-by-operator" and time.monotonic() < deadline:
+                _send_goto(gcs, "mission-item", goal, sitl.rover.origin)
+                wait_until(lambda: vs.control == "paused-by-operator", 1.0)
+            assert vs.control == "paused-by-operator" and "MISSION_ACK accepted" in vs.control_reason
+    finally:
+        gcs.close()
+        pair.b.close()
+        pair.a.close()
