@@ -116,10 +116,7 @@ class ServiceConfig:
     rounds: bool = False                    # a fleet in lockstep rounds: the update waits for every driven vehicle's report
     on_complete: str = "hold"               # at the mission's end (and on shutdown): hold | disarm | rtl | none
     auto_resume_after_own_failsafe: bool = False   # re-take a vehicle that failsafed while its link was lost
-    #: a guided destination the vehicle reports (POSITION_TARGET_GLOBAL_INT) that the service did
-    #: not send is an operator's "fly to here"; off for a Rover with object avoidance (OA_TYPE > 0),
-    #: which reports its detour point instead of the target
-    target_reports: bool = True
+    target_reports: bool = True             # a reported guided destination not the service's is an operator's (false: OA_TYPE > 0)
     signing_key: str = ""                   # path to a 32-byte MAVLink 2 key file (0600); "" = off
     bearing_key: str = ""                   # HMAC key file(s) of bearings, as signing_key; {vehicle} -> id; "" = off
     zenoh_mode: str = "peer"
