@@ -6,6 +6,7 @@ ArduPilot Rover streams it in GUIDED), pauses it; the service's own targets neve
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 
@@ -27,6 +28,29 @@ from robustloc.sim.sitl import SitlConfig, SitlVehicle
 STANDS = 3.0   # s the operator's choice must stand: past the arrival timeout and re-sends
 
 
+@contextlib.contextmanager
+def station_beside_the_service(tmp_path, **config):
+    """The service driving a SITL rover over Zenoh, and a ground station (system 255) on the
+    rover's own UDP link, which the service does not hear; yields (service, sitl, station)
+    once the mission has made three steps."""
+    port = free_port("udp")
+    pair = open_zenoh_pair()
+    cfg = ServiceConfig(vehicles=(1,), max_steps=0, candidates=36, journal=str(tmp_path / "j.db"),
+                        arrival_timeout=1.0, **config)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=7, lockstep=False,
+                                                         udp=(f"udpout:127.0.0.1:{port}",)), session=pair.b)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    try:
+        with Service(cfg, session=pair.a) as svc, sitl:
+            assert gcs.wait_heartbeat(timeout=10)
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30), "the mission did not start"
+            yield svc, sitl, gcs, pair
+    finally:
+        gcs.close()
+        pair.b.close()
+        pair.a.close()
+
+
 def _send_goto(gcs, kind: str, goal, origin) -> None:
     """What a ground station sends for "fly to here" at ``goal`` (m, LOCAL_NED)."""
     lat, lon = local_to_geodetic(goal[0], goal[1], origin[0], origin[1])
@@ -46,42 +70,28 @@ def _send_goto(gcs, kind: str, goal, origin) -> None:
                                       ("global", "reports a guided target"),
                                       ("local", "reports a guided target")])
 def test_a_fly_to_here_over_the_stations_own_link_pauses_the_vehicle_and_stands(tmp_path, kind, why):
-    port = free_port("udp")
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), max_steps=0, candidates=36, journal=str(tmp_path / "j.db"),
-                           arrival_timeout=1.0)
-    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=7, lockstep=False,
-                                                         udp=(f"udpout:127.0.0.1:{port}",)), session=pair.b)
-    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
-    try:
-        with Service(config, session=pair.a) as svc, sitl:
-            assert gcs.wait_heartbeat(timeout=10)
-            vs, c = svc.core.vehicles[1], svc.core.counters
-            assert wait_until(lambda: vs.steps >= 3, 30), "the mission did not start"
-            here = sitl.state().believed
-            goal = (here[0] + 0.5, here[1])
-            # one "fly to here" may cross the service's next target on the wire and lose to
-            # it before any report shows it (docs: what is not detected); the operator clicks again
-            deadline = time.monotonic() + 15
-            while vs.control != "paused-by-operator" and time.monotonic() < deadline:
-                _send_goto(gcs, kind, goal, sitl.rover.origin)
-                wait_until(lambda: vs.control == "paused-by-operator", 1.0)
-            assert vs.control == "paused-by-operator", "the operator's fly-to-here was not seen"
-            assert why in vs.control_reason, vs.control_reason
-            health = keys.service_queryable("robustloc", "health")   # a snapshot, refreshed by the worker
-            assert wait_until(lambda: query_json(pair.b, health)["vehicles_paused_by_operator"] == [1], 5)
-            sent = c["command.target"], c["command.target_resent"]
-            _send_goto(gcs, kind, goal, sitl.rover.origin)   # the operator's last word stands
-            assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 15), sitl.state()
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < STANDS:
-                assert (c["command.target"], c["command.target_resent"]) == sent
-                time.sleep(0.05)
-            assert math.dist(sitl.state().believed[:2], goal) < 0.02 and sitl.state().mode == GUIDED
-    finally:
-        gcs.close()
-        pair.b.close()
-        pair.a.close()
+    with station_beside_the_service(tmp_path) as (svc, sitl, gcs, pair):
+        vs, c = svc.core.vehicles[1], svc.core.counters
+        here = sitl.state().believed
+        goal = (here[0] + 0.5, here[1])
+        # one "fly to here" may cross the service's next target on the wire and lose to
+        # it before any report shows it (docs: what is not detected); the operator clicks again
+        deadline = time.monotonic() + 15
+        while vs.control != "paused-by-operator" and time.monotonic() < deadline:
+            _send_goto(gcs, kind, goal, sitl.rover.origin)
+            wait_until(lambda: vs.control == "paused-by-operator", 1.0)
+        assert vs.control == "paused-by-operator", "the operator's fly-to-here was not seen"
+        assert why in vs.control_reason, vs.control_reason
+        health = keys.service_queryable("robustloc", "health")   # a snapshot, refreshed by the worker
+        assert wait_until(lambda: query_json(pair.b, health)["vehicles_paused_by_operator"] == [1], 5)
+        sent = c["command.target"], c["command.target_resent"]
+        _send_goto(gcs, kind, goal, sitl.rover.origin)   # the operator's last word stands
+        assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 15), sitl.state()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < STANDS:
+            assert (c["command.target"], c["command.target_resent"]) == sent
+            time.sleep(0.05)
+        assert math.dist(sitl.state().believed[:2], goal) < 0.02 and sitl.state().mode == GUIDED
 
 
 def test_the_services_own_targets_reported_back_are_never_an_operator(tmp_path):
@@ -148,29 +158,15 @@ def test_with_target_reports_off_a_reported_destination_is_no_takeover_but_a_gui
     """``target_reports = false`` (a Rover with object avoidance reports its detour point):
     an unacknowledged position target over the station's own link no longer pauses the
     vehicle (the control against the test above), a guided waypoint's MISSION_ACK still does."""
-    port = free_port("udp")
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), max_steps=0, candidates=36, journal=str(tmp_path / "j.db"),
-                           arrival_timeout=1.0, target_reports=False)
-    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=7, lockstep=False,
-                                                         udp=(f"udpout:127.0.0.1:{port}",)), session=pair.b)
-    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
-    try:
-        with Service(config, session=pair.a) as svc, sitl:
-            assert gcs.wait_heartbeat(timeout=10)
-            vs = svc.core.vehicles[1]
-            assert wait_until(lambda: vs.steps >= 3, 30), "the mission did not start"
-            here = sitl.state().believed
-            goal = (here[0] + 0.5, here[1])
-            for _ in range(3):
-                _send_goto(gcs, "local", goal, sitl.rover.origin)
-                assert not wait_until(lambda: vs.control == "paused-by-operator", 1.0), vs.control_reason
-            deadline = time.monotonic() + 15
-            while vs.control != "paused-by-operator" and time.monotonic() < deadline:
-                _send_goto(gcs, "mission-item", goal, sitl.rover.origin)
-                wait_until(lambda: vs.control == "paused-by-operator", 1.0)
-            assert vs.control == "paused-by-operator" and "MISSION_ACK accepted" in vs.control_reason
-    finally:
-        gcs.close()
-        pair.b.close()
-        pair.a.close()
+    with station_beside_the_service(tmp_path, target_reports=False) as (svc, sitl, gcs, _pair):
+        vs = svc.core.vehicles[1]
+        here = sitl.state().believed
+        goal = (here[0] + 0.5, here[1])
+        for _ in range(3):
+            _send_goto(gcs, "local", goal, sitl.rover.origin)
+            assert not wait_until(lambda: vs.control == "paused-by-operator", 1.0), vs.control_reason
+        deadline = time.monotonic() + 15
+        while vs.control != "paused-by-operator" and time.monotonic() < deadline:
+            _send_goto(gcs, "mission-item", goal, sitl.rover.origin)
+            wait_until(lambda: vs.control == "paused-by-operator", 1.0)
+        assert vs.control == "paused-by-operator" and "MISSION_ACK accepted" in vs.control_reason
