@@ -151,6 +151,13 @@ class EstimateSnapshot:
     update_ms: float
     failure: str = ""
 
+    @property
+    def known_cov(self) -> np.ndarray | None:
+        """``source_cov`` when it is known (present and finite), else None: before the source
+        enters, the graph's is infinite until its range is bounded."""
+        c = self.source_cov
+        return c if c is not None and np.all(np.isfinite(c)) else None
+
 
 def _no_baseline(n: int) -> str:
     return f"no baseline: all {n} bearings from one position"

@@ -240,8 +240,7 @@ class ServiceApi:
             "estimate": None if snap is None else {
                 "step": snap.step, "observable": snap.observable, "reason": snap.reason,
                 "source": None if snap.source is None else [float(c) for c in snap.source],
-                "source_cov": (np.asarray(snap.source_cov).tolist() if snap.source_cov is not None
-                               and np.all(np.isfinite(snap.source_cov)) else None),   # unknown: null, as published
+                "source_cov": None if snap.known_cov is None else np.asarray(snap.known_cov).tolist(),
                 "bearings": snap.bearings},
             "plans": {v: p.to_dict() for v, p in self.last_plan.items()},
             "counters": dict(self.counters),

@@ -312,7 +312,7 @@ def run_replay(args: argparse.Namespace) -> int:
     for i, s in enumerate(snaps):
         if i % every and i != len(snaps) - 1:
             continue
-        sig = sigma_max(s.source_cov)
+        sig = sigma_max(s.known_cov)
         if args.json:
             print(json.dumps({"update": s.step, "bearings": s.bearings, "observable": s.observable,
                               "source": None if s.source is None else [float(c) for c in s.source],

@@ -63,8 +63,8 @@ def estimate_message(snap: EstimateSnapshot, wall: float, **extra: Any) -> Estim
     """The Estimate message of an estimator snapshot at ``wall`` (s since the epoch);
     ``extra``: criterion, criterion_value, timings. Observable only with a source and a
     finite covariance."""
-    cov = None if snap.source_cov is None or not np.all(np.isfinite(snap.source_cov)) else tuple(
-        tuple(float(c) for c in row) for row in snap.source_cov)
+    known = snap.known_cov
+    cov = None if known is None else tuple(tuple(float(c) for c in row) for row in known)
     return Estimate(step=snap.step, time=wall,
                     source=None if snap.source is None else tuple(float(c) for c in snap.source),
                     source_cov=cov, poses={v: tuple(p) for v, p in snap.poses.items()},

@@ -42,15 +42,8 @@ def replay_journal(journal: str | Path, config: str | Path | None = None, *, all
 
 
 def sigma_max(cov: Any) -> float | None:
-    """sqrt of the largest eigenvalue of a 2x2 covariance, m (None without one, or with an
-    unknown one: an infinite covariance before the source's range is bounded)."""
-    return None if not known_covariance(cov) else float(covariance_criteria(cov)["e"])
-
-
-def known_covariance(cov: Any) -> bool:
-    """A covariance to report: present and finite (before the source's range is bounded the
-    estimator's is infinite: unknown)."""
-    return cov is not None and all(math.isfinite(float(c)) for row in cov for c in row)
+    """sqrt of the largest eigenvalue of a 2x2 covariance, m (None without one)."""
+    return None if cov is None else float(covariance_criteria(cov)["e"])
 
 
 def estimate_rows(timed: Sequence[tuple[float | None, EstimateSnapshot]]) -> tuple[list[str], list[list[Any]]]:
@@ -60,9 +53,9 @@ def estimate_rows(timed: Sequence[tuple[float | None, EstimateSnapshot]]) -> tup
     rows = []
     for wall, s in timed:
         src = ("", "") if s.source is None else tuple(float(c) for c in s.source)
-        cov = ("", "", "") if not known_covariance(s.source_cov) else (
-            float(s.source_cov[0][0]), float(s.source_cov[0][1]), float(s.source_cov[1][1]))
-        sig = sigma_max(s.source_cov)
+        known = s.known_cov
+        cov = ("", "", "") if known is None else (float(known[0][0]), float(known[0][1]), float(known[1][1]))
+        sig = sigma_max(known)
         row = [s.step, "" if wall is None else wall, s.bearings, int(bool(s.observable)), *src, *cov,
                "" if sig is None else sig, s.reason]
         for v in vehicles:
