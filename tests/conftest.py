@@ -53,6 +53,13 @@ def query_json(session: zenoh.Session, key: str, payload: dict | None = None, ti
     return json.loads(replies[0].ok.payload.to_bytes())
 
 
+def wait_service_reachable(session: zenoh.Session, prefix: str = "robustloc", timeout: float = 30.0) -> None:
+    """Until a read of the service's state answers over ``session``: a client's session
+    learns of a service's new queryables asynchronously, and a get before that gets no reply."""
+    key = f"{prefix}/service/state"
+    assert wait_until(lambda: [r for r in session.get(key, timeout=2.0) if r.ok], timeout), f"no reply on {key}"
+
+
 def journal_mission_state(journal) -> str | None:
     """The last mission state in a journal file, read-only beside the service writing it."""
     if not os.path.exists(journal):

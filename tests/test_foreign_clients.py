@@ -14,7 +14,7 @@ import zenoh
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from conftest import free_port, open_zenoh_pair, query_json, wait_until, zenoh_config
+from conftest import free_port, open_zenoh_pair, query_json, wait_service_reachable, wait_until, zenoh_config
 from robustloc.bridges import autopilot, keys
 from robustloc.bridges.autopilot import GUIDED, HOLD, GoTo, Mode
 from robustloc.bridges.geodesy import local_to_geodetic
@@ -269,6 +269,7 @@ def test_a_write_under_a_wildcard_changes_nothing_and_is_one_counted_refusal(tmp
         with Service(config, session=pair.a) as svc:
             # no vehicle is heard: autostart waits, so the mission is started by hand
             assert svc.snapshot()["mission"]["state"] == "idle"
+            wait_service_reachable(pair.b)
             assert query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "start"})["ok"]
             events = svc.core.journal.appended
             writes = [("robustloc/service/*", {"command": "pause"}), ("robustloc/**", {"command": "stop"}),

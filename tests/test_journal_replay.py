@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import free_port, wait_until
+from conftest import free_port, wait_service_reachable
 
 from robustloc.errors import InputError
 from robustloc.scenario_files import load_mission
@@ -210,10 +210,8 @@ def test_a_restarted_service_answers_estimate_and_plan_as_before_and_counts_the_
                            refine=False)
     try:
         with Service(config, session=pair.a) as svc:
-            # the client's session learns of the new queryables asynchronously: ask until they answer
-            asked = keys.service_queryable("robustloc", "state")
-            assert wait_until(lambda: [r for r in pair.b.get(asked, timeout=2.0) if r.ok], 30), "no state queryable"
-            state = query_json(pair.b, asked)
+            wait_service_reachable(pair.b)
+            state = query_json(pair.b, keys.service_queryable("robustloc", "state"))
             replies = [r.ok.payload.to_bytes() for r in pair.b.get(keys.estimate("robustloc"), timeout=10) if r.ok]
             assert len(replies) == 1, "no reply on estimate after the restart"
             est = json.loads(replies[0])
