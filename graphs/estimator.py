@@ -231,6 +231,10 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
 
     def __init__(self, config: EstimatorConfig | None = None, store=None) -> None:
         super().__init__(config, store)
+        #: GTSAM's elimination: Cholesky, or QR for the rest of the estimator's life once
+        #: Cholesky called a system indeterminate (``qr_switches`` counts it: 0 or 1)
+        self._factorization = "CHOLESKY"
+        self.qr_switches = 0
         self._smoother = self._new_smoother()
         self._tick = 0.0
         self._pending: list[tuple[object, tuple]] = []   # (factor, tag) not yet committed
@@ -283,6 +287,8 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         # factor ever removed, memory that grows with the mission (GTSAM's own default for
         # the fixed-lag smoother; the indices come back in getNewFactorsIndices either way)
         p.findUnusedFactorSlots = True
+        if self._factorization != "CHOLESKY":
+            p.setFactorization(self._factorization)
         if self.config.optimizer == "dogleg":
             p.setOptimizationParams(gtsam.ISAM2DoglegParams())
         return gtsam.IncrementalFixedLagSmoother(float(self.config.lag), p)
@@ -481,13 +487,32 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
                 self.regates += 1
                 reason = self._restart()
         except EstimationError as exc:
-            failure = str(exc)
+            if exc.indeterminate and self._factorization == "CHOLESKY":
+                reason, failure = self._switch_to_qr(exc)
+            else:
+                failure = str(exc)
+        if failure:
             self.failures += 1
             self.last_failure = failure
             log.warning("estimator update failed, rolled back: %s", failure)
             self._rollback()
             reason = failure
         return self._snapshot(reason, failure, 1e3 * (time.perf_counter() - t0))
+
+    def _switch_to_qr(self, exc: EstimationError) -> tuple[str, str]:
+        """GTSAM's Cholesky (``choleskyPartial``) calls a frontal block indeterminate when
+        its last diagonal entry is 2^12 below the one before it (or below 2^-12 alone): a
+        well-posed but badly scaled system meets that test (a wide start prior beside very
+        precise odometry, eigenvalues 1e8 apart). QR has no such test: the smoother is
+        rebuilt from the records with QR for the rest of this estimator's life, and the
+        update made again. Returns (reason, failure) of that update."""
+        log.warning("GTSAM's Cholesky called the system indeterminate (%s): rebuilding with QR", exc)
+        self._factorization = "QR"
+        self.qr_switches = 1
+        try:
+            return self._restart(), ""
+        except EstimationError as again:
+            return str(again), str(again)
 
 
     def _commit(self, entering: bool, initial: np.ndarray | None, gated: tuple = ()) -> None:
@@ -564,7 +589,8 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
             mt = re.search(r"variable\s+(\d+)", msg)
             var = describe_key(int(mt.group(1))) if mt else None
             first = msg.strip().splitlines()[0] if msg.strip() else type(exc).__name__
-            raise EstimationError(f"GTSAM: {first}" + (f" (near {var})" if var else ""), variable=var) from exc
+            raise EstimationError(f"GTSAM: {first}" + (f" (near {var})" if var else ""), variable=var,
+                                  indeterminate="Indeterminant" in msg or "Indeterminate" in msg) from exc
         # bookkeeping only after GTSAM accepted the update
         for key in latest:
             if key in self._pose_tick:

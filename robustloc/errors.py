@@ -24,11 +24,13 @@ class ObservabilityError(RobustlocError):
 
 
 class EstimationError(RobustlocError):
-    """The solver failed; ``variable`` names the unconstrained key when GTSAM says so."""
+    """The solver failed; ``variable`` names the unconstrained key when GTSAM says so;
+    ``indeterminate`` when GTSAM called the linear system indeterminate."""
 
-    def __init__(self, message: str, variable: str | None = None) -> None:
+    def __init__(self, message: str, variable: str | None = None, indeterminate: bool = False) -> None:
         super().__init__(message)
         self.variable = variable
+        self.indeterminate = indeterminate
 
 
 class ConfigError(RobustlocError):

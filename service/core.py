@@ -160,7 +160,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
 
     def diagnostics(self) -> Diagnostics:
         counters = dict(self.counters)
-        for name in ("outliers", "restarts", "resolves", "regates"):   # the graph estimator's own counts
+        for name in ("outliers", "restarts", "resolves", "regates", "qr_switches"):   # the graph estimator's own counts
             if getattr(self.est, name, 0):
                 counters[f"estimator.{name}"] = int(getattr(self.est, name))
         for source in self.counter_sources:

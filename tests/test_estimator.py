@@ -227,6 +227,7 @@ def test_gtsam_failure_is_caught_named_and_rolled_back():
             return getattr(self.real, name)
 
     est._smoother = FailOnce(est._smoother)
+    est._factorization = "QR"       # as after a switch: indeterminate under QR is a failure
     est.add_odometry(1, [0.01, 0.0])
     est.add_bearing(1, 1.2)
     s = est.update()
@@ -241,6 +242,24 @@ def test_gtsam_failure_is_caught_named_and_rolled_back():
     assert s2.failure == ""
     assert s2.observable
     assert np.linalg.norm(s2.source - good.source) < 0.2
+
+
+def test_a_wide_start_prior_beside_precise_odometry_switches_to_qr_and_converges():
+    """GTSAM's Cholesky calls this well-posed system indeterminate (its frontal block's
+    last diagonal 2^12 below the one before): the estimator rebuilds with QR, loses
+    nothing, and its source carries the start prior's 5 cm."""
+    est = E.GraphEstimator(E.EstimatorConfig(start_position_std=0.05))
+    snaps, _u = drive(est, 120, seed=4)
+    last = snaps[-1]
+    assert est.qr_switches == 1 and est.failures == 0
+    assert all(s.failure == "" for s in snaps)
+    assert last.observable and last.bearings == 121
+    err = last.source - SOURCE
+    assert err @ np.linalg.solve(last.source_cov, err) < 13.8     # chi2(2) at 0.999
+    assert np.linalg.eigvalsh(last.source_cov)[0] > 0.8 * 0.05 ** 2   # the whole frame's 5 cm
+    control = E.GraphEstimator()
+    drive(control, 120, seed=4)
+    assert control.qr_switches == 0
 
 
 def test_estimation_error_carries_variable():
