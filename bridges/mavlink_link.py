@@ -218,6 +218,13 @@ class MavlinkLink:
             self._mav.seq = (self._mav.seq + 1) % 256
         return frame
 
+    def set_source_system(self, system: int) -> None:
+        """Frames this link sends carry ``system`` from now on (a vehicle rebooted with a new
+        SYSID_THISMAV); its own frames echoed back are recognised by it."""
+        with self._codec_lock:
+            self._mav.srcSystem = system
+            self._ids = (system, self._ids[1])
+
     def send(self, msg: Any) -> bytes:
         """Pack ``msg`` (MAVLink 2, signed if configured), publish it; returns the frame."""
         with self._send_lock:  # pack + publish in one step: signed timestamps leave in order

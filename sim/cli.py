@@ -108,7 +108,10 @@ def run(args: argparse.Namespace) -> int:
         try:
             with vehicle:
                 start = vehicle.rover.scenario.start   # a fleet's scenario: this vehicle's
-                print(f"robustloc sim: vehicle {args.vehicle} ({scenario.name}, start {start[0]:g}, "
+                system = vehicle.rover.system
+                print(f"robustloc sim: vehicle {args.vehicle}"
+                      f"{f' (MAVLink system {system})' if system != args.vehicle else ''} ({scenario.name}, "
+                      f"start {start[0]:g}, "
                       f"{start[1]:g}) running, seed "
                       f"{vehicle.rover.seed} (--seed reruns it), prefix {args.prefix}; "
                       f"{where}; Ctrl-C to stop", flush=True)

@@ -85,8 +85,12 @@ class Rover(RoverMotion):
                 self.params.set(name, value)
             except InputError as exc:
                 raise ConfigError(str(exc)) from exc
+        #: the MAVLink system id: SYSID_THISMAV at boot (default the vehicle's id; ``vehicle``
+        #: stays the rover's Zenoh key and scenario start). A PARAM_SET of it takes effect at
+        #: the next reboot, as on ArduPilot.
+        self.system = int(self.params["SYSID_THISMAV"])
         # encoder used only to build message objects; transports pack them with their own seq
-        self._mav = M.MAVLink(None, srcSystem=vehicle, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
+        self._mav = M.MAVLink(None, srcSystem=self.system, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
         self.transports: list[Transport] = []
         self.rejected_sysid = 0
 
@@ -146,6 +150,12 @@ class Rover(RoverMotion):
         self.gcs_last_seen = None
         self.boot_us = self.time_us
         self.reboots += 1
+        self.system = int(self.params["SYSID_THISMAV"])
+        self._mav.srcSystem = self.system
+        for t in self.transports:
+            setter = getattr(t, "set_source_system", None)
+            if setter is not None:
+                setter(self.system)
         self.mode = self._initial_mode()
         self.guided_target = None
         self.streams.reset()
@@ -238,7 +248,7 @@ class Rover(RoverMotion):
 
     def _reply_for(self, msg_id: int) -> Any:
         """The reply to MAV_CMD_REQUEST_MESSAGE ``msg_id``, or None if there is none."""
-        reply = telemetry.requested(self._mav, msg_id, vehicle=self.vehicle, home=self.home, origin=self.origin,
+        reply = telemetry.requested(self._mav, msg_id, vehicle=self.system, home=self.home, origin=self.origin,
                                     unix_us=self.unix_at_zero_us + self.time_us)
         name = telemetry.msg_name(msg_id)
         return reply if reply is not None else self._build(name) if name in STREAMABLE else None
@@ -363,14 +373,14 @@ class Rover(RoverMotion):
     def _for_me(self, msg: Any) -> bool:
         ts = getattr(msg, "target_system", 0)
         tc = getattr(msg, "target_component", 0)
-        return ts in (0, self.vehicle) and tc in (0, M.MAV_COMP_ID_AUTOPILOT1)
+        return ts in (0, self.system) and tc in (0, M.MAV_COMP_ID_AUTOPILOT1)
 
     def handle(self, msg: Any, wall: float) -> None:
         """Process one received MAVLink message (pymavlink object); never raises on bad content."""
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             return
-        if msg.get_srcSystem() == self.vehicle and mtype == "HEARTBEAT":
+        if msg.get_srcSystem() == self.system and mtype == "HEARTBEAT":
             return  # our own echo
         handler = getattr(self, "_on_" + mtype.lower(), None)
         if handler is None:
@@ -465,7 +475,7 @@ class Rover(RoverMotion):
 
     def _on_set_mode(self, msg: Any, wall: float) -> None:
         # legacy SET_MODE: no ack message exists for it; the heartbeat shows the result
-        if msg.target_system not in (0, self.vehicle) or not msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if msg.target_system not in (0, self.system) or not msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return
         self.set_mode(int(msg.custom_mode))
 

@@ -98,6 +98,12 @@ class MavutilTransport:
         with self._lock:
             self.conn.mav.send(msg)
 
+    def set_source_system(self, system: int) -> None:
+        """Frames from ``system`` from now on (a reboot after SYSID_THISMAV changed)."""
+        with self._lock:
+            self.conn.mav.srcSystem = system
+            self.conn.source_system = system
+
     def close(self) -> None:
         self._closed.set()
         self._thread.join(timeout=1.0)
@@ -111,9 +117,12 @@ class MavutilTransport:
 class ZenohTransport:
     """MAVLink over Zenoh through :class:`robustloc.bridges.mavlink_link.MavlinkLink` (vehicle side)."""
 
-    def __init__(self, session: Any, vehicle: int, deliver: Inbox, *, prefix: str = "robustloc",
-                 signing: Any = None) -> None:
-        self.link = MavlinkLink(session, vehicle, side="vehicle", prefix=prefix, source_system=vehicle,
+    def __init__(self, session: Any, vehicle: int, deliver: Inbox, *, system: int | None = None,
+                 prefix: str = "robustloc", signing: Any = None) -> None:
+        """``vehicle``: the key the frames go on; ``system``: their MAVLink system id
+        (default ``vehicle``)."""
+        self.link = MavlinkLink(session, vehicle, side="vehicle", prefix=prefix,
+                                source_system=vehicle if system is None else system,
                                 source_component=M.MAV_COMP_ID_AUTOPILOT1, signing=signing, recv_queue=False)
         self.link.add_callback(deliver)
 
@@ -122,6 +131,9 @@ class ZenohTransport:
 
     def send(self, msg: Any) -> None:
         self.link.send(msg)
+
+    def set_source_system(self, system: int) -> None:
+        self.link.set_source_system(system)
 
     def close(self) -> None:
         self.link.close()
