@@ -21,7 +21,8 @@ from robustloc.graphs.mission import MAX_BEARING_BOUND_DEG, MISSIONS, MissionMod
 TRUTH_KEYS = ("source", "start", "start_heading_deg", "steps", "vehicles")
 
 
-#: m: a scenario's step, as the service's ``step`` setting allows it (1 mm .. 10 km)
+#: m: a step, the scenario's and the service's ``step`` setting (1 mm .. 10 km; below 1 mm no
+#: vehicle's position telemetry, float32 m, resolves the arrival)
 STEP_RANGE_M = (1e-3, 1e4)
 #: m: the largest |x|, |y| of a source or start, the service's bound on a vehicle's
 #: LOCAL_POSITION_NED and the SITL's on a target (the Earth's radius is 6.4e6 m)

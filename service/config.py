@@ -33,7 +33,7 @@ from robustloc.graphs.mission import MissionModel
 from robustloc.graphs.planner import REFINE_SCORED
 from robustloc.graphs.records import BEARING_STD_MAX, EstimatorConfig
 from robustloc.graphs.policy import canonical_rule_name, parse_rule
-from robustloc.scenario_files import load_mission
+from robustloc.scenario_files import STEP_RANGE_M, load_mission
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +57,6 @@ PLAN_CPU_LIMIT = 0.05
 SERVICE_SYSTEM_ID = 245
 #: what the service commands the vehicles it controls when a mission ends
 ON_COMPLETE = ("hold", "disarm", "rtl", "none")
-#: m: the shortest step (below it no vehicle's position telemetry, float32 m, resolves the arrival)
-MIN_STEP = 1e-3
 #: the most steps or re-sends a count may ask for (a 32-bit signed integer, as every JSON reader holds)
 MAX_COUNT = 2**31 - 1
 #: every duration setting, s: (0 is refused, the largest accepted). Finite bounds: a vehicle
@@ -272,8 +270,9 @@ def _validate(c: ServiceConfig) -> None:
         v = getattr(c, name)
         if not (math.isfinite(v) and (0 < v if positive else 0 <= v) and v <= hi):
             raise ConfigError(f"{name} must be in {'(0' if positive else '[0'}, {hi:g}] s, got {v:g}")
-    if c.step > 1e4 or 0 < c.step < MIN_STEP:
-        raise ConfigError(f"step must be 0 (the scenario's) or in {MIN_STEP:g}..1e4 m, got {c.step:g}")
+    if c.step > STEP_RANGE_M[1] or 0 < c.step < STEP_RANGE_M[0]:
+        raise ConfigError(f"step must be 0 (the scenario's) or in {STEP_RANGE_M[0]:g}..{STEP_RANGE_M[1]:g} m, "
+                          f"got {c.step:g}")
     for name in ("system_id", "component_id"):
         if not 1 <= getattr(c, name) <= 255:
             raise ConfigError(f"{name} must be in 1..255, got {getattr(c, name)}")
