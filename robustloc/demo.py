@@ -123,7 +123,9 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
     config = ServiceConfig(prefix=opts.prefix, vehicles=vehicles, scenario=opts.scenario, criterion=opts.criterion,
                            candidates=opts.candidates, estimator=opts.estimator, guard=opts.guard,
                            max_steps=opts.steps, journal=str(journal),
-                           plan_candidates=0 if view is None else FAN_CANDIDATES)
+                           plan_candidates=0 if view is None else FAN_CANDIDATES,
+                           # a fleet in lockstep rounds, as the comparison plans it
+                           rounds=len(vehicles) > 1)
     make_dir(opts.out, "--out folder")
     for suffix in ("", "-wal", "-shm", ".lock"):
         p = Path(str(journal) + suffix)
@@ -175,6 +177,7 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                     running.enter_context(sim)
                 deadline = time.monotonic() + opts.timeout
                 done_steps = 0
+                timed_out = True
                 while time.monotonic() < deadline:
                     finished = svc.wait(timeout=0.1)
                     mission = dict(svc.snapshot().get("mission", {}))
@@ -183,6 +186,7 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                         bar.update(steps - done_steps)
                     done_steps = steps
                     if finished:
+                        timed_out = False
                         break
                     if svc.error is not None:
                         raise RobustlocError(f"service worker died: {svc.error}")
@@ -210,7 +214,9 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
     result = DemoResult(completed=mission.get("state") == "completed", steps=sum(mission.get("steps", {}).values()),
                         estimate=estimate, source=src, error=error, sigma_axes=axes, wall_s=round(wall, 2),
                         criterion=opts.criterion, journal=str(journal), bearings=int(est.get("bearings") or 0),
-                        reason=mission.get("reason", ""), truth=truth)
+                        reason=(f"timed out after {opts.timeout:g} s (mission {mission.get('state', '?')}: "
+                                f"{mission.get('reason', '')})" if timed_out else mission.get("reason", "")),
+                        truth=truth)
     (opts.out / "result.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
     plot_trajectory(result, est.get("source_cov"), opts.out / "trajectory.png", scenario)
     return result
@@ -262,7 +268,8 @@ def register(sub: Any) -> None:
     d = sub.add_parser("demo", help="SITL rover + service on loopback Zenoh: the paper-2016 mission")
     d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     d.add_argument("--camera", action="store_true", help="bearings from the camera through the OpenCV bridge")
-    d.add_argument("--steps", type=int, default=120, help="mission steps (default 120)")
+    d.add_argument("--steps", type=int, default=None,
+                   help="mission steps per vehicle (default the scenario's steps: 120 for the presets)")
     d.add_argument("--seed", type=int, default=1, help="SITL noise seed (default 1)")
     d.add_argument("--scenario", default="paper-2016", help="scenario preset or TOML (default paper-2016)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -298,9 +305,13 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def _run_demo(args: argparse.Namespace) -> int:
-    steps = args.steps if args.max_steps is None else args.max_steps   # --max-steps: serve's name for it
+    flag = "--steps" if args.max_steps is None else "--max-steps"     # --max-steps: serve's name for it
+    steps = args.steps if args.max_steps is None else args.max_steps
+    if steps is None:
+        steps = load_scenario(args.scenario).steps
     if steps < 1:
-        raise ConfigError(f"--steps must be a positive integer, got {steps}")
+        raise ConfigError(f"{flag} must be a positive integer in a demo (its mission ends; serve's "
+                          f"--max-steps 0 runs without a budget), got {steps}")
     if args.seed < 0:
         raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
     if not args.timeout > 0:

@@ -98,9 +98,12 @@ class BearingIntake:
 
     def _admit(self, vs: VehicleState, b: Bearing, now: float) -> None:
         """A bearing on the vehicle's boot clock: early, or checked."""
+        if not vs.registered and vs.first_position is not None and b.frame == "world":
+            # the start pose waits for the heading only for a body-frame bearing
+            self._register_and_release(vs, now)
         if not vs.registered:
             # valid but early (Zenoh keys are not ordered against each other): kept until the
-            # vehicle's first position, at most MAX_EARLY of them
+            # vehicle's first position (and its heading), at most MAX_EARLY of them
             if len(vs.early) >= MAX_EARLY:
                 self.reject("bearing", f"vehicle {b.vehicle} has no position yet ({MAX_EARLY} bearings waiting)")
                 return

@@ -89,6 +89,9 @@ ORIGIN_REQUESTS = 5
 NOT_READY_COMMANDS = 5
 #: other system ids remembered per vehicle key (a vehicle with another SYSID_THISMAV, a bridge's mix-up)
 MAX_OTHER_SYSTEMS = 8
+#: s of the vehicle's clock a first position waits for an ATTITUDE (the start pose's heading)
+#: before the vehicle is registered at heading 0 (counted: ``vehicle.no_attitude``)
+ATTITUDE_GRACE = 2.0
 #: two vehicles' EKF origins further apart than this (m) put their local frames apart
 ORIGINS_AGREE_M = 0.05
 #: a guided target the vehicle reports is one the service sent when within this (m) of it,
@@ -161,6 +164,8 @@ class VehicleState:
     status_text: str = ""   # the autopilot's latest STATUSTEXT (at most 50 characters)
     telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
     yaw: float = 0.0
+    attitude_seen: bool = False   # an ATTITUDE with a valid yaw has come (the start pose waits for it)
+    first_position: tuple[float, float, float] | None = None   # (t, x, y) of the first position: the start pose
     registered: bool = False
     pose_times: Rows | None = None   # vehicle clock s of each pose (8 bytes a pose)
     first_pose_time: float = -math.inf   # pose_times[0], kept: once spilled it is a read of the file
@@ -360,6 +365,10 @@ class VehicleControl:
         elif isinstance(tm, Attitude):
             if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:
                 vs.yaw = tm.yaw
+                vs.attitude_seen = True
+                if not vs.registered and vs.first_position is not None and vs.link != Link.REBOOTED:
+                    self._register_and_release(vs, now)
+                    self._release_held(vs, now)
             else:
                 self.reject("mavlink", f"vehicle {vehicle} ATTITUDE yaw {tm.yaw!r} out of range", publish=False)
         elif isinstance(tm, GlobalOrigin):
@@ -611,10 +620,19 @@ class VehicleControl:
             if vs.link == Link.CONFIGURING:
                 self._configure(vs, now)
         if not vs.registered:
-            self._register(vs, t, x, y)
-            early, vs.early = vs.early, []
-            for b in early:
-                self._check_bearing(vs, b, now)
+            # the start pose is the first position and the vehicle's heading: a body-frame
+            # bearing at it is turned by the heading, so it waits for the vehicle's ATTITUDE
+            # (LOCAL_POSITION_NED often comes first), at most ATTITUDE_GRACE s of its clock; a
+            # world-frame bearing does not (BearingIntake._admit)
+            if vs.first_position is None:
+                vs.first_position = (t, x, y)
+            waiting_world = any(b.frame == "world" for b in vs.early)
+            if vs.attitude_seen or waiting_world or t - vs.first_position[0] >= ATTITUDE_GRACE:
+                if not (vs.attitude_seen or waiting_world):
+                    self.counters["vehicle.no_attitude"] += 1
+                    log.warning("vehicle %d: no ATTITUDE in %.0f s of telemetry: its start heading is taken as 0 "
+                                "(a body-frame bearing at the start pose is turned by it)", vehicle, ATTITUDE_GRACE)
+                self._register_and_release(vs, now)
         if vs.phase == Phase.MOVING and vs.target is not None:
             if math.hypot(x - vs.target[0], y - vs.target[1]) <= self._tolerance():
                 # at the target: after a restart the bearing may predate this sample, so any
@@ -626,6 +644,14 @@ class VehicleControl:
             vs.resume_pending = False
             self._resume_vehicle(vs, now)
         self._release_held(vs, now)
+
+    def _register_and_release(self, vs: VehicleState, now: float) -> None:
+        """Register the vehicle's start pose (its first position, its yaw now); then the
+        bearings that came before it are checked, in the order they came."""
+        self._register(vs, *vs.first_position)
+        early, vs.early = vs.early, []
+        for b in early:
+            self._check_bearing(vs, b, now)
 
     def _clock_back(self, vs: VehicleState, t: float, now: float) -> None:
         """A telemetry sample behind the newest: reordered, re-delivered (a burst, after a

@@ -30,12 +30,13 @@ STANDS = 3.0   # s an operator's choice must stand: three of the service's comma
 
 
 def registered_vehicle(session, svc: Service) -> MavlinkLink:
-    """Vehicle 1 over ``session`` (pymavlink codec): one heartbeat (GUIDED, armed) and two
-    positions, until the service has registered it; its link."""
+    """Vehicle 1 over ``session`` (pymavlink codec): one heartbeat (GUIDED, armed), two
+    positions and an attitude, until the service has registered it; its link."""
     link = MavlinkLink(session, 1, side="vehicle", source_system=1, source_component=1)
     link.send(link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
     link.send(link.mav.local_position_ned_encode(1000, 0.0, -0.5, 0, 0, 0, 0))
     link.send(link.mav.local_position_ned_encode(2000, 0.0, -0.5, 0, 0, 0, 0))
+    link.send(link.mav.attitude_encode(2000, 0, 0, 0.0, 0, 0, 0))    # its heading: the start pose's
     assert wait_until(lambda: svc.core.vehicles[1].registered, 10)
     return link
 

@@ -554,6 +554,7 @@ def test_fuzz_every_key_over_zenoh(tmp_path, nightly):
             assert wait_until(lambda: out_pub.matching_status.matching and bearing_pub.matching_status.matching, 5)
             # vehicle 1 appears at t = 1 s
             out_pub.put(bytes(mav.local_position_ned_encode(1000, 0.0, 0.0, 0, 0, 0, 0).pack(mav)))
+            out_pub.put(bytes(mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0).pack(mav)))   # its heading
             assert wait_until(lambda: svc.core.vehicles[1].registered, 5)
             rig_like = type("R", (), {})()
             rig_like.t, rig_like.x, rig_like.y, rig_like.accepted, rig_like.mav = 1.0, 0.0, 0.0, [b"{}"], mav

@@ -22,6 +22,7 @@ def _core(tmp_path):
     core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
     mav = _mav(1)
     core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(1000, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
+    core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)   # its heading
     return core, journal
 
 
@@ -298,3 +299,53 @@ def test_bearings_are_not_refused_for_leading_slow_telemetry(tmp_path, hz):
                 core.tick(ev[0])
         assert core.counters["bearing.ahead_of_telemetry"] == 0
         assert core.counters["bearing.held"] > 0   # the case under test: bearings led the telemetry
+
+
+def _bare_core(tmp_path):
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    journal = Journal(config.journal)
+    return ServiceCore(config, journal, Outputs(), clock=lambda: 10.0), journal, _mav(1)
+
+
+def test_the_start_pose_waits_for_the_vehicles_heading_before_a_body_frame_bearing(tmp_path):
+    """LOCAL_POSITION_NED comes before ATTITUDE (the SITL's order, and often ArduPilot's): a
+    body-frame bearing at the start pose waits for the heading it is turned by, and the
+    start pose is the first position with that heading."""
+    core, journal, mav = _bare_core(tmp_path)
+    try:
+        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(1000, 0.5, -0.25, 0, 0, 0, 0)), 10.0)
+        body = Bearing(vehicle=1, time=1.05, azimuth=-1.886, frame="body", sigma=0.1, seq=1).to_bytes()
+        core.handle_bearing_payload(1, body, 10.0)
+        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(1100, 0.5, -0.25, 0, 0, 0, 0)), 10.0)
+        assert not core.vehicles[1].registered and core.counters["bearing.before_position"] == 1
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1100, 0, 0, np.pi, 0, 0, 0)), 10.0)
+        assert core.vehicles[1].registered
+        core.flush(10.0)
+        start = [e.payload["start"] for e in journal.events(("vehicle",))]
+        assert start == [[0.5, -0.25, pytest.approx(np.pi)]]        # the first position, the heading
+        assert journal.count("bearing") == 1 and core.counters.get("vehicle.no_attitude", 0) == 0
+    finally:
+        journal.close()
+
+
+def test_a_world_frame_bearing_needs_no_heading_and_a_vehicle_without_attitude_starts_at_heading_0(tmp_path):
+    core, journal, mav = _bare_core(tmp_path)
+    try:   # a world-frame bearing is not turned by the heading: the start pose is made at once
+        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(1000, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
+        assert not core.vehicles[1].registered
+        core.handle_bearing_payload(1, _b(1.0, 0.5, 1), 10.0)
+        assert core.vehicles[1].registered and core.counters.get("bearing.before_position", 0) == 0
+    finally:
+        journal.close()
+    (tmp_path / "b").mkdir()
+    core, journal, mav = _bare_core(tmp_path / "b")
+    try:   # no ATTITUDE at all: registered after ATTITUDE_GRACE s of its clock, at heading 0, counted
+        from robustloc.service.vehicles import ATTITUDE_GRACE
+        for k in range(int(10 * ATTITUDE_GRACE) + 1):
+            assert not core.vehicles[1].registered, k
+            core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(1000 + 100 * k, 0.0, 0.0, 0, 0, 0, 0)),
+                                10.0)
+        assert core.vehicles[1].registered and core.counters["vehicle.no_attitude"] == 1
+        assert [e.payload["start"] for e in journal.events(("vehicle",))] == [[0.0, 0.0, 0.0]]
+    finally:
+        journal.close()

@@ -1,0 +1,50 @@
+"""`robustloc demo` (the SITL rovers and the service over loopback Zenoh) decides as
+`robustloc compare` does for the same scenario and seed: a body-frame sensor on a rover
+that does not start facing +x (its start pose needs the ATTITUDE that comes after its
+first position), and a fleet, which the demo runs in lockstep rounds as the comparison."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from robustloc.demo import DemoOptions, run_demo_mission
+from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
+from robustloc.sim.scenarios import load_scenario
+
+FLEET = "examples/scenarios/fleet-3.toml"
+
+
+def _scenario_file(tmp_path, text: str):
+    path = tmp_path / "scenario.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("heading", [180.0, 90.0])
+def test_a_body_frame_rover_facing_away_is_planned_as_the_comparison_plans_it(tmp_path, heading):
+    path = _scenario_file(tmp_path, f'name = "behind"\nsensor_frame = "body"\nstart_heading_deg = {heading}\n'
+                                    'source = [1.0, 2.0]\nstep = 0.05\n')
+    steps, seed = 12, 2
+    result = run_demo_mission(DemoOptions(out=tmp_path / "demo", steps=steps, seed=seed, scenario=str(path),
+                                          criterion="adaptive-d", quiet=True))
+    ref = simulate_run(RunSpec(load_scenario(path), "adaptive-d", "graph", 0, seed, steps))
+    assert result.completed and result.steps == steps
+    rows = [dict(zip(COLUMNS, r)) for r in ref.rows]
+    assert result.estimate == pytest.approx((rows[-1]["est_x"], rows[-1]["est_y"]), abs=1e-5)
+    # the first move is the comparison's (away from the source with the start heading taken as 0)
+    first = next(r for r in result.truth if r.get("event") == "arrival")
+    row = next(r for r in rows if r["step"] == 1)
+    assert math.dist((first["x"], first["y"]), (row["robot_x"], row["robot_y"])) < 1e-3
+
+
+def test_a_fleet_demo_runs_in_rounds_as_the_comparison(tmp_path):
+    steps, seed = 6, 1
+    result = run_demo_mission(DemoOptions(out=tmp_path / "demo", steps=steps, seed=seed, scenario=FLEET,
+                                          criterion="posterior-d", quiet=True))
+    scenario = load_scenario(FLEET)
+    ref = simulate_run(RunSpec(scenario, "posterior-d", "graph", 0, seed, steps))
+    assert result.completed and result.steps == steps * scenario.n_vehicles
+    last = dict(zip(COLUMNS, ref.rows[-1]))
+    assert result.estimate == pytest.approx((last["est_x"], last["est_y"]), abs=1e-5)
