@@ -65,7 +65,7 @@ from robustloc.graphs.factors import (
     robust_weight,
 )
 from robustloc.graphs.batch import range_profile, source_chi2
-from robustloc.graphs.graph_recovery import ENTRY_CHI2, GraphEstimatorRecovery
+from robustloc.graphs.graph_recovery import REPORT_CHI2, GraphEstimatorRecovery, range_unresolved
 from robustloc.graphs.keys import SOURCE_KEY, describe_key, pose_key  # noqa: F401 (public here too)
 from robustloc.graphs.models import wrap_angle
 from robustloc.graphs.records import (  # noqa: F401  (the estimators' public records, importable from here)
@@ -155,7 +155,8 @@ class PseudoLinearEstimator(EstimatorBase):
 
     def __init__(self, config: EstimatorConfig | None = None, store=None) -> None:
         super().__init__(config, store)
-        self._range_test: tuple[int, str] | None = None   # (bearings, reason) of the last range test
+        #: (bearings, reason, bounded at 1 sigma) of the last range test
+        self._range_test: tuple[int, str, bool] | None = None
 
     def update(self) -> EstimateSnapshot:
         t0 = time.perf_counter()
@@ -169,8 +170,12 @@ class PseudoLinearEstimator(EstimatorBase):
             sig = float(np.sqrt(np.mean(self.bearings.array[:, 4] ** 2)))
             cov = uncertainty_covariance(x, u, m, self.config.motion, sig)
         poses = {v: tuple(float(c) for c in tr.poses[-1]) for v, tr in self.tracks.items()}
+        # U U^T plans the next heading either way; it is the estimate's uncertainty only once
+        # the range profile bounds the range at 1 sigma (as the graph's pre-entry covariance)
+        known = reason == "" or (reason.startswith("range not yet resolved") and self._range_test is not None
+                                 and self._range_test[2])
         return EstimateSnapshot(self.step, x, cov, poses, reason == "", reason, len(self.bearings),
-                                1e3 * (time.perf_counter() - t0))
+                                1e3 * (time.perf_counter() - t0), cov_known=known)
 
     def _range_resolved(self, x: np.ndarray) -> str:
         """"" when the data bound the estimate's range: the bearings' chi^2 (positions at
@@ -191,9 +196,8 @@ class PseudoLinearEstimator(EstimatorBase):
         f = (1.0 + 2.0 * c.entry_rel_range_std, 1.0 / (1.0 + 2.0 * c.entry_rel_range_std))
         prof = range_profile(u, m, sig, u[-1], x, f, c.robust_loss, c.robust_k)
         rise = float(np.min(prof) - source_chi2(x, u, m, sig, c.robust_loss, c.robust_k))
-        why = "" if rise >= ENTRY_CHI2 else (f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} "
-                                             f"at x{f[0]:.2f} / x{f[1]:.2f} of the range")
-        self._range_test = (n, why)
+        why = range_unresolved(rise, f)
+        self._range_test = (n, why, rise >= REPORT_CHI2)
         return why
 
     def joint_covariance(self, vehicle: int) -> np.ndarray | None:

@@ -33,6 +33,18 @@ ENTRY_CHI2 = 4.0
 #: before entry, the maximum likelihood is the estimate reported (and planned on) once the
 #: same profile rises by this much (1 sigma each side); below, the pseudo-linear estimate
 REPORT_CHI2 = 1.0
+
+
+def range_unresolved(rise: float, factors: tuple[float, float]) -> str:
+    """The entry test's reason when the range profile's chi^2 ``rise`` (the least of its
+    values at ``factors`` x the range, minus the estimate's) is below ENTRY_CHI2, else "".
+    A negative rise is an estimate the data do not support: another range fits better."""
+    if rise >= ENTRY_CHI2:
+        return ""
+    at = f"at x{factors[0]:.2f} / x{factors[1]:.2f} of the range"
+    if rise < 0:
+        return f"range not yet resolved: chi2 falls by {-rise:.2f} {at} (the bearings fit another range better)"
+    return f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} {at}"
 #: bisection steps of the range floor's search (``GraphEstimatorRecovery._near_range``)
 RANGE_FLOOR_STEPS = 4
 #: directions of the range floor's first profile grid (within +-60 deg; the entry test's: 241)
@@ -264,8 +276,7 @@ class GraphEstimatorRecovery:
             rise = float(np.min(prof) - source_chi2(sol.source, u[keep], m[keep], sig[keep], c.robust_loss,
                                                     c.robust_k))
             bounded = rise >= REPORT_CHI2
-            why = "" if rise >= ENTRY_CHI2 else (f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} "
-                                                 f"at x{f[0]:.2f} / x{f[1]:.2f} of the range")
+            why = range_unresolved(rise, f)
         self._entry_try = (n, sol.source, cov_ml, why, bounded)
         # the range floor's inputs, evaluated only when a rule asks for it (range_floor);
         # none when the range is bounded at 1 sigma: the maximum likelihood is then the

@@ -139,6 +139,8 @@ class EstimateSnapshot:
 
     source: (2,) m, world; source_cov: (2, 2) m^2; poses: vehicle -> (x, y, theta);
     observable: the source is in the graph; reason: why not, or "".
+    cov_known: False when ``source_cov`` is only a planning figure, not the estimate's
+    uncertainty (the implicit estimator's U U^T before its range is bounded at 1 sigma).
     """
 
     step: int
@@ -150,13 +152,15 @@ class EstimateSnapshot:
     bearings: int
     update_ms: float
     failure: str = ""
+    cov_known: bool = True
 
     @property
     def known_cov(self) -> np.ndarray | None:
-        """``source_cov`` when it is known (present and finite), else None: before the source
-        enters, the graph's is infinite until its range is bounded."""
+        """``source_cov`` when it is known (present, finite, ``cov_known``), else None: before
+        the source enters, the graph's is infinite until its range is bounded, and the
+        implicit estimator's U U^T is no uncertainty until its range is bounded at 1 sigma."""
         c = self.source_cov
-        return c if c is not None and np.all(np.isfinite(c)) else None
+        return c if self.cov_known and c is not None and np.all(np.isfinite(c)) else None
 
 
 def _no_baseline(n: int) -> str:

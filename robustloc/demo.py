@@ -92,18 +92,21 @@ class DemoResult:
     bearings: int
     reason: str = ""
     truth: list = field(default_factory=list)
+    observable: bool = False
+    estimate_reason: str = ""   # why the source is not observable (the estimator's reason), or ""
 
     def to_json(self) -> dict[str, Any]:
         return {"steps": self.steps, "error": self.error, "criterion": self.criterion, "wall_s": self.wall_s,
                 "completed": self.completed, "estimate": self.estimate, "source": self.source,
                 "sigma_axes_1sigma": self.sigma_axes, "bearings": self.bearings, "journal": self.journal,
-                "reason": self.reason}
+                "reason": self.reason, "observable": self.observable, "estimate_reason": self.estimate_reason}
 
     def table(self) -> str:
         est = "-" if self.estimate is None else f"({self.estimate[0]:.4f}, {self.estimate[1]:.4f}) m"
         axes = "-" if self.sigma_axes is None else f"{self.sigma_axes[0]:.4f} m x {self.sigma_axes[1]:.4f} m"
         rows = [("estimate", est), ("true source", f"({self.source[0]:.4f}, {self.source[1]:.4f}) m"),
                 ("error", "-" if self.error is None else f"{self.error:.4f} m"),
+                ("observable", "yes" if self.observable else f"no: {self.estimate_reason or 'no estimate'}"),
                 ("covariance ellipse (1 sigma)", axes), ("steps", str(self.steps)),
                 ("bearings", str(self.bearings)), ("criterion", self.criterion),
                 ("wall time", f"{self.wall_s:.1f} s"),
@@ -216,7 +219,8 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                         criterion=opts.criterion, journal=str(journal), bearings=int(est.get("bearings") or 0),
                         reason=(f"timed out after {opts.timeout:g} s (mission {mission.get('state', '?')}: "
                                 f"{mission.get('reason', '')})" if timed_out else mission.get("reason", "")),
-                        truth=truth)
+                        truth=truth, observable=bool(est.get("observable")),
+                        estimate_reason=str(est.get("reason") or ""))
     (opts.out / "result.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
     plot_trajectory(result, est.get("source_cov"), opts.out / "trajectory.png", scenario)
     return result

@@ -48,3 +48,13 @@ def test_a_fleet_demo_runs_in_rounds_as_the_comparison(tmp_path):
     assert result.completed and result.steps == steps * scenario.n_vehicles
     last = dict(zip(COLUMNS, ref.rows[-1]))
     assert result.estimate == pytest.approx((last["est_x"], last["est_y"]), abs=1e-5)
+
+
+def test_a_demo_that_never_resolves_the_range_says_so(tmp_path):
+    """A source 58 m away after 6 steps of 1 cm: the demo's estimate is the pre-entry one,
+    with no covariance, and the table says why it is not observable."""
+    path = _scenario_file(tmp_path, 'name = "far"\nsource = [50.0, -30.0]\n')
+    result = run_demo_mission(DemoOptions(out=tmp_path / "demo", steps=6, scenario=str(path), quiet=True))
+    assert result.completed and not result.observable and result.sigma_axes is None
+    assert result.estimate_reason.startswith("range not yet resolved")
+    assert "observable                    no: range not yet resolved" in result.table()

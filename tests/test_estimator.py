@@ -603,3 +603,30 @@ def test_a_bearing_wider_than_the_model_can_use_is_refused():
     MissionModel(name="widest", bearing_bound_deg=MAX_BEARING_BOUND_DEG)
     with pytest.raises(ConfigError, match="bearing_bound_deg"):
         MissionModel(name="too-wide", bearing_bound_deg=90.0)
+
+
+def test_the_implicit_estimators_covariance_is_unknown_until_its_range_is_bounded():
+    """U U^T at a pseudo-linear estimate biased short says nothing of a far source: the
+    snapshot keeps it for planning, and publishes no covariance (known_cov None) until the
+    range profile bounds the range at 1 sigma; the reason says when the data prefer
+    another range (a negative rise)."""
+    far = np.array([50.0, -30.0])
+    est = E.make_estimator("implicit")
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    rng = np.random.default_rng(3)
+    u = np.zeros(2)
+    snaps = []
+    for k in range(40):
+        if k:
+            step = 0.01 * np.array([math.cos(0.3 * k), math.sin(0.3 * k)])
+            u = u + step
+            est.add_odometry(1, step)
+        est.add_bearing(1, wrap_angle(azimuth(far, u) + rng.uniform(-BOUND, BOUND)))
+        snaps.append(est.update())
+    last = snaps[-1]
+    assert not last.observable and last.source_cov is not None and last.known_cov is None
+    assert "range not yet resolved" in last.reason
+    assert any("chi2 falls by" in s.reason and "fit another range better" in s.reason for s in snaps)
+    near = E.make_estimator("implicit")
+    s, _ = drive(near, 120, seed=4)
+    assert s[-1].observable and s[-1].known_cov is not None
