@@ -118,7 +118,15 @@ def run(args: argparse.Namespace) -> int:
                                     args.timeout, where), "mission status")
             _print({"health": health, "mission": mission["mission"]})
         elif cmd == "estimate":
-            _print(json.loads(query(session, keys.estimate(prefix), None, args.timeout, where)))
+            try:
+                _print(json.loads(query(session, keys.estimate(prefix), None, args.timeout, where)))
+            except TransportError:
+                # no estimate: is it the service that is missing, or only its first estimate?
+                health = json.loads(query(session, keys.service_queryable(prefix, "health"), None,
+                                          min(args.timeout, 2.0), where))
+                raise TransportError(f"the service is running but has published no estimate on "
+                                     f"{keys.estimate(prefix)} yet (mission {health.get('mission')!r}, "
+                                     f"health {health.get('status')!r})") from None
         elif cmd == "config":
             payload = parse_changes(args.changes) if args.action == "set" else None
             if args.action == "get" and args.changes:

@@ -30,6 +30,9 @@ def test_client_reads_and_commands_the_service(tmp_path, capsys):
     ep = m.pair.endpoint
     try:
         with Service(m.config, session=m.pair.a) as svc:
+            code, _, err = client(capsys, ep, "--timeout", "1", "estimate")   # before its first estimate
+            assert code == 1 and err.count("\n") == 1, err
+            assert "the service is running but has published no estimate" in err and "'idle'" in err, err
             m.start_sims()
             code, (status,), _ = client(capsys, ep, "status")
             assert code == 0 and status["mission"]["state"] == "idle" and "status" in status["health"]
