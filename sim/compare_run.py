@@ -46,7 +46,7 @@ from robustloc.graphs.batch import marginal_at
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
 from robustloc.graphs.models import azimuth_gradient, wrap_angle
 from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
-from robustloc.sim.oracle import info_bound, is_oracle, oracle_heading, oracle_horizon
+from robustloc.sim.oracle import info_bound, information_det, is_oracle, oracle_heading, oracle_horizon
 from robustloc.sim.scenarios import Scenario
 from robustloc.sim.sensors import Goniometer, fleet_seed, noise_streams
 
@@ -145,11 +145,10 @@ class CrlbAccumulator:
 def crlb_sqrt_trace(info) -> float:
     """sqrt(tr(J^-1)) of a 2x2 information matrix; inf when J is (numerically) singular."""
     j = np.asarray(info, dtype=float)
-    det = j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0]
-    tr = j[0, 0] + j[1, 1]
-    if not (np.isfinite(det) and tr > 0 and det > 1e-12 * tr * tr):
+    det = information_det(j)
+    if det == 0.0:
         return math.inf
-    return math.sqrt(tr / det)          # tr(J^-1) = tr(J) / det(J) for 2x2
+    return math.sqrt((j[0, 0] + j[1, 1]) / det)          # tr(J^-1) = tr(J) / det(J) for 2x2
 
 
 def crlb_of_path(source, positions, bearing_std: float) -> float:

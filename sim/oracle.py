@@ -65,12 +65,28 @@ def oracle_horizon(name: str, steps_left: int) -> int:
     return LOOKAHEAD_HORIZON if ORACLE_HORIZONS[name] == "lookahead" else max(1, int(steps_left))
 
 
-def info_bound(info) -> float:
-    """det(J)^(-1/4), m, of a 2x2 information matrix J (the geometric mean of the CRLB's
-    semi-axes: what D-optimality minimises); inf when J is singular."""
+#: a 2x2 information matrix J is singular to working precision when det(J) <= this x tr(J)^2:
+#: det is the difference of two products of size up to tr^2 / 4, so below that it is rounding
+#: (bearings from a path whose sweep, seen from the source, is under about 1e-6 rad)
+SINGULAR_DET = 1e-12
+
+
+def information_det(info) -> float:
+    """det(J) of a 2x2 information matrix J; 0.0 when J is singular to working precision
+    (det <= SINGULAR_DET tr(J)^2, or not finite): the one test of :func:`info_bound` and
+    ``compare_run.crlb_sqrt_trace``."""
     j = np.asarray(info, dtype=float)
     det = float(j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0])
-    return det ** -0.25 if det > 0 and math.isfinite(det) else math.inf
+    tr = float(j[0, 0] + j[1, 1])
+    return det if math.isfinite(det) and tr > 0 and det > SINGULAR_DET * tr * tr else 0.0
+
+
+def info_bound(info) -> float:
+    """det(J)^(-1/4), m, of a 2x2 information matrix J (the geometric mean of the CRLB's
+    semi-axes: what D-optimality minimises); inf when J is singular to working precision
+    (:func:`information_det`)."""
+    det = information_det(info)
+    return det ** -0.25 if det > 0 else math.inf
 
 
 def oracle_heading(info, source, current, *, step: float, bearing_std: float, initial_range: float,
@@ -95,4 +111,5 @@ def oracle_heading(info, source, current, *, step: float, bearing_std: float, in
     return Decision(float(res.heading), float(res.score), res.criterion.key, "oracle")
 
 
-__all__ = ["ORACLES", "ORACLE_HORIZONS", "info_bound", "is_oracle", "oracle_heading", "oracle_horizon"]
+__all__ = ["ORACLES", "ORACLE_HORIZONS", "SINGULAR_DET", "info_bound", "information_det", "is_oracle", "oracle_heading",
+           "oracle_horizon"]

@@ -37,6 +37,46 @@ def test_info_bound_is_the_geometric_mean_of_the_crlb_semi_axes():
     assert info_bound(np.array([[1.0, 1.0], [1.0, 1.0]])) == math.inf
 
 
+FARFAR = """
+name = "farfar"
+source = [1e7, -1e7]
+start = [-1e7, 1e7]
+step = 0.001
+"""
+
+
+def test_info_bound_and_the_crlb_call_the_same_information_singular():
+    """Bearings from a 3 cm path 2.8e7 m from the source sweep about 1e-9 rad: det J is then
+    rounding (its sign too), so both bounds are inf, not a finite number of noise."""
+    from robustloc.sim.compare_run import crlb_sqrt_trace
+
+    src = np.array([1e7, -1e7])
+    acc = CrlbAccumulator(src, math.radians(10) / math.sqrt(3))
+    for k in range(30):
+        acc.add(np.array([-1e7, 1e7]) + k * 1e-3 * np.array([0.6, 0.8]))
+    assert crlb_sqrt_trace(acc.info) == math.inf
+    assert info_bound(acc.info) == math.inf
+    rounding = np.array([[1.0, 1.0], [1.0, 1.0 + 1e-14]])     # det 1e-14 > 0, but 12 digits below tr^2
+    assert crlb_sqrt_trace(rounding) == math.inf and info_bound(rounding) == math.inf
+    # a regular J keeps its value: the threshold is relative to tr(J)^2
+    assert info_bound(1e-20 * np.diag([4.0, 0.25])) == pytest.approx(1e10)
+
+
+def test_a_comparison_at_1e7_m_warns_of_nothing(tmp_path):
+    """The oracle's info bound of such a path was a finite number in some runs and inf in
+    others, and the median of their paired differences averaged +inf and -inf (numpy's
+    RuntimeWarning on stderr, even with --quiet)."""
+    import warnings
+
+    (tmp_path / "farfar.toml").write_text(FARFAR)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        result = compare(str(tmp_path / "farfar.toml"), runs=6, steps=30, strategies="identification-d,oracle-final-d",
+                         figures=False, out=tmp_path / "out")
+    gap = result.summary["oracles"]["oracle-final-d"]["info_bound"]["identification-d"]["30"]
+    assert gap["median_ratio"] == 1.0      # both inf in every run: no information either way
+
+
 def test_the_oracle_plans_the_information_at_the_truth():
     """With one bearing from the start, the best straight leg of H bearings at the truth: a
     brute-force scan of the same objective (det J after the leg) agrees with the oracle."""
