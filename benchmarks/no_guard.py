@@ -88,18 +88,29 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dirs", nargs="+", type=Path)
     ap.add_argument("--baseline", default="identification-d")
-    ap.add_argument("--step", type=float, default=None, help="step length, m (default: from summary.json's scenario)")
+    ap.add_argument("--step", type=float, default=None, help="step length, m (default: summary.json's step)")
     args = ap.parse_args(argv)
     data: dict[str, dict] = {}
     step = args.step
+    first = None
     for d in args.dirs:
-        summary = json.loads((d / "summary.json").read_text())
+        try:
+            summary = json.loads((d / "summary.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"{d}: no comparison's summary.json ({exc})") from None
         unguarded = not summary["guard"]
+        first = first or summary
+        if (summary["scenario"], summary["seed"]) != (first["scenario"], first["seed"]):
+            raise SystemExit(f"{d}: scenario {summary['scenario']!r} seed {summary['seed']}, not the first "
+                             f"directory's {first['scenario']!r} seed {first['seed']}: its runs do not pair")
         if step is None:
+            step = summary.get("step")
+        if step is None:                  # a summary.json written before it recorded the step
             try:
                 step = load_scenario(summary["scenario"]).step
             except RobustlocError:
-                raise SystemExit(f"scenario {summary['scenario']!r} is not a preset: pass --step") from None
+                raise SystemExit(f"{d}/summary.json has no step and scenario {summary['scenario']!r} is not a "
+                                 "preset: pass --step") from None
         for s, v in read_runs(d).items():
             bound = parse_rule(s).family not in UNGUARDED_FAMILIES + ("baseline",)
             name = f"{s} (no guard)" if unguarded and bound else s

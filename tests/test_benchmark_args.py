@@ -48,3 +48,34 @@ def test_source_solve_refuses_what_it_cannot_time(args, says):
                        timeout=60)
     assert p.returncode == 2 and p.stdout == ""
     assert p.stderr.strip().splitlines()[-1].startswith(f"source_solve.py: error: {says}") and "Traceback" not in p.stderr
+
+
+BEHIND2 = """
+name = "behind2"
+source = [-3.0, -2.0]
+start = [0.0, 0.0]
+start_heading_deg = 123.0
+step = 0.05
+bearing_bound_deg = 5.0
+bearing_noise = "gaussian"
+steps = 60
+"""
+
+
+def test_no_guard_reads_the_step_of_a_scenario_file_from_summary_json(tmp_path):
+    from robustloc.sim.compare import compare
+
+    (tmp_path / "behind2.toml").write_text(BEHIND2)
+    compare(str(tmp_path / "behind2.toml"), runs=2, steps=9, strategies="identification-d,posterior-d",
+            figures=False, out=tmp_path / "on")
+    compare(str(tmp_path / "behind2.toml"), runs=2, steps=9, strategies="identification-d,posterior-d",
+            figures=False, guard=False, out=tmp_path / "off")
+    p = subprocess.run([sys.executable, str(BENCHMARKS / "no_guard.py"), str(tmp_path / "on"), str(tmp_path / "off")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    rows = [line.split(" | ")[0].lstrip("| ") for line in p.stdout.splitlines()[2:]]
+    assert rows == ["identification-d", "posterior-d", "posterior-d (no guard)"]
+    compare("paper-2016", runs=2, steps=9, strategies="identification-d", figures=False, out=tmp_path / "paper")
+    p = subprocess.run([sys.executable, str(BENCHMARKS / "no_guard.py"), str(tmp_path / "on"), str(tmp_path / "paper")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and "do not pair" in p.stderr and "Traceback" not in p.stderr
