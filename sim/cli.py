@@ -13,7 +13,7 @@ from typing import Any
 from robustloc.bridges.signing import SigningConfig
 from robustloc.bridges.zenoh_session import add_zenoh_arguments, describe, open_session, settings_from_args
 from robustloc.errors import ConfigError
-from robustloc.sim.scenarios import PRESETS, load_scenario
+from robustloc.sim.scenarios import PRESETS, RUNNABLE_CASES, load_scenario
 from robustloc.sim.sitl import LOCKSTEP_TICK_US, SitlConfig, SitlVehicle
 
 logger = logging.getLogger(__name__)
@@ -39,7 +39,8 @@ def register(subparsers: Any) -> None:
                     "and/or pymavlink UDP/TCP; goniometer bearings on <prefix>/<vehicle>/bearing, "
                     "ground truth on <prefix>/sim/truth.")
     p.add_argument("--scenario", default="paper-2016",
-                   help=f"preset ({', '.join(PRESETS)}) or a .toml file (default: paper-2016)")
+                   help=f"preset ({', '.join(PRESETS)}), a case of the estimator grid ({', '.join(RUNNABLE_CASES)}) "
+                        "or a .toml file (default: paper-2016)")
     p.add_argument("--vehicle", type=int, default=1,
                    help="MAVLink system id (default 1); with a fleet's scenario (its vehicles key) also which of "
                         "its starts, the N-th")

@@ -15,6 +15,11 @@ simulated robot of :mod:`robustloc.sim.compare_run`, then writes to ``--out``:
 ``--seeds`` runs one comparison per seed side by side; ``--grid FILE`` one per scenario of a
 grid file (:mod:`robustloc.sim.grid`).
 
+A reused ``--out`` never mixes runs: the output folder is checked before any run
+(:func:`check_output_dir`), and the files an earlier comparison wrote there
+(:func:`previous_outputs`: the tool's own names, its ``seed-N`` and grid scenario folders) are
+removed before this one's are written; nothing else in the folder is touched.
+
 This module is the runner and the CLI: configuration, the (parallel) runs, runs.csv,
 and the order in which the files are written.
 
@@ -43,14 +48,16 @@ from robustloc.errors import ConfigError
 from robustloc.graphs.planner import kernel_loaded
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult, RunSpec, simulate_run
 from robustloc.sim.oracle import ORACLES
-from robustloc.sim.plots import write_figures
+from robustloc.sim.plots import FIGURE_NAMES, write_figures
 from robustloc.sim.report import REFERENCE, arrays, markdown, seeds_markdown, summarise
-from robustloc.sim.scenarios import PRESETS, Scenario, load_scenario
+from robustloc.sim.scenarios import PRESETS, RUNNABLE_CASES, Scenario, load_scenario
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("graph", "implicit")
+#: ``robustloc compare``'s runs per strategy and candidate headings when not given
+DEFAULT_RUNS, DEFAULT_CANDIDATES = 200, 360
 
 
 @dataclass(frozen=True)
@@ -65,7 +72,7 @@ class CompareConfig:
     seed: int = 0
     jobs: int = 1
     guard: bool = True
-    candidates: int = 360
+    candidates: int = DEFAULT_CANDIDATES
     #: the rule every strategy is paired against; None: identification-d when it is among the
     #: strategies, else no pairing (summary.json's ``baseline`` is then null)
     baseline: str | None = None
@@ -192,16 +199,134 @@ def csv_text(results: list[RunResult], table: str = "rows") -> str:
 
 
 # ----------------------------------------------------------------------------------------------
+# The output folder
+# ----------------------------------------------------------------------------------------------
+
+#: the files :func:`compare` writes into its folder (paths.csv with a fleet; figures unless --no-figures)
+RUN_FILES = ("runs.csv", "paths.csv", "summary.json", "summary.md") + FIGURE_NAMES
+#: the files :func:`compare_seeds` writes beside its ``seed-N`` folders
+SEEDS_FILES = ("seeds.md", "seeds.json")
+#: the files ``robustloc compare --grid`` writes beside its scenario folders (sim.grid)
+GRID_FILES = ("grid.json", "grid.md", "grid.png")
+#: every file name a comparison writes into an output folder
+OUTPUT_FILES = RUN_FILES + SEEDS_FILES + GRID_FILES
+
+
+def check_output_dir(path: str | Path) -> None:
+    """ConfigError unless ``path`` is, or can be made, a writable folder whose output names
+    (:data:`OUTPUT_FILES`) are free for files; nothing is created."""
+    path = Path(path)
+    if path.exists() or path.is_symlink():
+        if not path.is_dir():
+            raise ConfigError(f"output directory {path} exists and is not a directory")
+        taken = [n for n in OUTPUT_FILES if (path / n).is_dir()]
+        if taken:
+            raise ConfigError(f"cannot write {path / taken[0]}: a directory of that name is in the way")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise ConfigError(f"output directory {path} is not writable")
+        return
+    parent = next(p for p in path.absolute().parents if p.exists())
+    if not parent.is_dir():
+        raise ConfigError(f"cannot create output directory {path}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"cannot create output directory {path}: {parent} is not writable")
+
+
+def _json_of(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+
+
+def _is_summary(data) -> bool:
+    """A comparison's summary.json (the keys :func:`robustloc.sim.report.summarise` writes)."""
+    return isinstance(data, dict) and {"scenario", "strategies", "checkpoints"} <= set(data)
+
+
+def previous_outputs(out: str | Path) -> list[Path]:
+    """The files and folders an earlier comparison wrote into ``out``, deepest first: its
+    :data:`OUTPUT_FILES` when ``out`` holds its summary.json, seeds.json or grid.json (the
+    tool's own, by their keys) or a ``seed-N`` folder with its summary.json, and likewise
+    inside those ``seed-N`` folders and the scenario folders a grid.json names. Nothing
+    else: a user's own file of another name, or a folder the tool did not make, is not listed."""
+    out = Path(out)
+    if not out.is_dir():
+        return []
+    summary, seeds, grid = (_json_of(out / n) for n in ("summary.json", "seeds.json", "grid.json"))
+    ours = _is_summary(summary) or (isinstance(seeds, list) and bool(seeds) and all(_is_summary(s) for s in seeds))
+    subfolders = sorted(p for p in out.glob("seed-*") if p.name[5:].isdigit())
+    if isinstance(grid, dict) and isinstance(grid.get("table"), dict) and "strategies" in grid:
+        ours = True
+        subfolders += [out / n for n in grid["table"]
+                       if isinstance(n, str) and n not in ("", ".", "..") and Path(n).name == n]
+    found: list[Path] = []
+    for sub in subfolders:
+        if sub.is_dir() and not sub.is_symlink() and _is_summary(_json_of(sub / "summary.json")):
+            ours = True
+            found += previous_outputs(sub) + [sub]
+    if not ours:
+        return []
+    return found + [out / n for n in OUTPUT_FILES if (out / n).is_file() or (out / n).is_symlink()]
+
+
+def clear_previous_outputs(out: str | Path) -> list[Path]:
+    """Remove :func:`previous_outputs` of ``out`` (a folder only once it is empty: a user's
+    file in it stays, and so does the folder); the paths removed."""
+    removed = []
+    for p in previous_outputs(out):
+        try:
+            if p.is_dir() and not p.is_symlink():
+                if not any(p.iterdir()):
+                    p.rmdir()
+                    removed.append(p)
+            else:
+                p.unlink()
+                removed.append(p)
+        except OSError as exc:
+            raise ConfigError(f"cannot remove {p}, an earlier comparison's output: {exc}") from exc
+    if removed:
+        log.info("removed %d files of an earlier comparison in %s", len(removed), out)
+    return removed
+
+
+def make_output_dir(out: str | Path) -> Path:
+    """``out`` checked (:func:`check_output_dir`), emptied of an earlier comparison's outputs
+    (:func:`clear_previous_outputs`) and created."""
+    out = Path(out)
+    check_output_dir(out)
+    clear_previous_outputs(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot create output directory {out}: {exc}") from exc
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
 # The comparison
 # ----------------------------------------------------------------------------------------------
 
 def named_strategies(text: str | None) -> tuple[str, ...]:
     """Canonical strategy names of ``text`` ("a,b"; None or "all": every strategy of
-    :data:`~robustloc.sim.strategies.STRATEGIES`); an empty or blank ``text`` is a
-    ConfigError (an empty list names nothing, it does not mean all)."""
+    :data:`~robustloc.sim.strategies.STRATEGIES`; "all" among other names: those strategies
+    and then the others, e.g. ``all,oracle-d``); an empty or blank ``text`` is a ConfigError
+    (an empty list names nothing, it does not mean all), and so is a name ``all`` already holds."""
     if text is not None and not str(text).strip():
         raise ConfigError("--strategies is empty: name at least one strategy (or 'all', or leave --strategies out)")
-    return parse_strategies(text)
+    tokens = [] if text is None else [t.strip() for t in str(text).split(",") if t.strip()]
+    alls = [t for t in tokens if t.lower() == "all"]
+    try:
+        if text is None or not alls:
+            return parse_strategies(text)
+        others = parse_strategies(",".join(t for t in tokens if t.lower() != "all")) if len(alls) < len(tokens) else ()
+    except ConfigError as exc:
+        raise ConfigError(f"{exc}; --strategies also takes all (the {len(STRATEGIES)} rules run by default) and "
+                          f"the compare-only {', '.join(ORACLES)}") from None
+    twice = [t for t in others if t in STRATEGIES] or alls[1:]
+    if twice:
+        raise ConfigError(f"strategy listed twice in {text!r}: 'all' already holds {twice[0]}")
+    return STRATEGIES + others
 
 
 def _baseline_name(text: str) -> str:
@@ -212,38 +337,54 @@ def _baseline_name(text: str) -> str:
     return parse_strategies(text)[0]
 
 
-def compare(scenario: str | Scenario = "paper-2016", *, runs: int = 200, steps: int | None = None,
+def compare_config(scenario: str | Scenario = "paper-2016", *, runs: int = DEFAULT_RUNS, steps: int | None = None,
+                   strategies: str | tuple[str, ...] | None = None, estimator: str = "graph", seed: int = 0,
+                   jobs: int = 1, guard: bool = True, candidates: int = DEFAULT_CANDIDATES,
+                   baseline: str | None = None) -> CompareConfig:
+    """The :class:`CompareConfig` of :func:`compare`'s arguments (ConfigError for a bad one)."""
+    scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    names = strategies if isinstance(strategies, tuple) else named_strategies(strategies)
+    return CompareConfig(scenario=scn, strategies=names, runs=runs, steps=scn.steps if steps is None else steps,
+                         estimator=estimator, seed=seed, jobs=jobs, guard=guard, candidates=candidates,
+                         baseline=None if baseline is None else _baseline_name(baseline))
+
+
+#: the arguments of :func:`compare` that :func:`compare_config` takes
+_CONFIG_ARGS = ("runs", "steps", "strategies", "estimator", "jobs", "guard", "candidates", "baseline")
+
+
+def compare(scenario: str | Scenario = "paper-2016", *, runs: int = DEFAULT_RUNS, steps: int | None = None,
             strategies: str | tuple[str, ...] | None = None, estimator: str = "graph", seed: int = 0,
-            jobs: int = 1, out: str | Path = "out/compare", guard: bool = True, candidates: int = 360,
+            jobs: int = 1, out: str | Path = "out/compare", guard: bool = True, candidates: int = DEFAULT_CANDIDATES,
             progress: bool = False, figures: bool = True, command: str | None = None,
             baseline: str | None = None) -> CompareResult:
     """Run the comparison and write runs.csv, summary.json, summary.md and the figures to ``out``.
 
-    ``scenario``: preset name, TOML path or Scenario; ``steps``: default the scenario's;
-    ``strategies``: "a,b" or a tuple (default all); ``baseline``: the rule every strategy is
-    paired against, one of the strategies (None: identification-d when it is among them, else
-    no pairing). Bad arguments raise ConfigError before any run.
+    ``scenario``: preset or estimator-grid case name, TOML path or Scenario; ``steps``:
+    default the scenario's; ``strategies``: "a,b" or a tuple (default all); ``baseline``: the
+    rule every strategy is paired against, one of the strategies (None: identification-d when
+    it is among them, else no pairing). Bad arguments and an output folder that cannot be
+    written raise ConfigError before any run; once the runs are done an earlier comparison's
+    outputs in ``out`` are removed (:func:`clear_previous_outputs`), so the folder holds this
+    run's files only, beside any file of the user's.
     """
-    scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    names = strategies if isinstance(strategies, tuple) else named_strategies(strategies)
-    config = CompareConfig(scenario=scn, strategies=names, runs=runs, steps=scn.steps if steps is None else steps,
-                           estimator=estimator, seed=seed, jobs=jobs, guard=guard, candidates=candidates,
-                           baseline=None if baseline is None else _baseline_name(baseline))
+    config = compare_config(scenario, runs=runs, steps=steps, strategies=strategies, estimator=estimator, seed=seed,
+                            jobs=jobs, guard=guard, candidates=candidates, baseline=baseline)
+    scn = config.scenario
     out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"cannot create output directory {out}: {exc}") from exc
+    check_output_dir(out)
     t0 = time.perf_counter()
     results = run_all(config, progress=progress)
     wall = time.perf_counter() - t0
+    make_output_dir(out)
     csv_path = out / "runs.csv"
     csv_path.write_text(csv_text(results), encoding="utf-8")
     if scn.n_vehicles > 1:
         (out / "paths.csv").write_text(csv_text(results, "paths"), encoding="utf-8")
     summary = summarise(config, results, wall)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    cmd = command or (f"robustloc compare --scenario {scn.name} --runs {runs} --steps {config.steps} --jobs {jobs} "
+    where = scenario if isinstance(scenario, (str, Path)) else scn.name
+    cmd = command or (f"robustloc compare --scenario {where} --runs {runs} --steps {config.steps} --jobs {jobs} "
                       f"--estimator {estimator} --seed {seed}{'' if guard else ' --no-guard'} --out {out}")
     (out / "summary.md").write_text(markdown(summary, cmd), encoding="utf-8")
     figs: tuple[Path, ...] = ()
@@ -261,6 +402,11 @@ def compare_seeds(scenario: str | Scenario = "paper-2016", *, seeds: tuple[int, 
     if not seeds or len(set(seeds)) != len(seeds):
         raise ConfigError(f"seeds must be distinct, got {seeds!r}")
     out = Path(out)
+    check_output_dir(out)
+    for s in seeds:                       # every seed's arguments and folder checked before any run
+        compare_config(scenario, seed=s, **{k: v for k, v in kwargs.items() if k in _CONFIG_ARGS})
+        check_output_dir(out / f"seed-{s}")
+    make_output_dir(out)
     results = [compare(scenario, seed=s, out=out / f"seed-{s}", **kwargs) for s in seeds]
     summaries = [r.summary for r in results]
     cmd = command or f"robustloc compare --seeds {','.join(map(str, seeds))} --out {out}"
@@ -288,23 +434,31 @@ def register(subparsers) -> None:
                      "compared run by run with a baseline (paired error ratio with a bootstrap 95 % CI, "
                      "win rate, Wilcoxon signed-rank test with Holm's adjustment across strategies). "
                      "Writes runs.csv, summary.json, summary.md and the figures to --out."))
-    p.add_argument("--scenario", default="paper-2016", help=f"preset ({', '.join(PRESETS)}) or a .toml file")
-    p.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per strategy (default 200)")
+    p.add_argument("--scenario", default=None,
+                   help=f"preset ({', '.join(PRESETS)}), a case of the estimator grid ({', '.join(RUNNABLE_CASES)}) "
+                        "or a .toml file (default paper-2016; not with --grid, whose file lists the scenarios)")
+    p.add_argument("--runs", type=int, default=None,
+                   help=f"Monte Carlo runs per strategy (default {DEFAULT_RUNS}; with --grid the file's runs, else 40)")
     p.add_argument("--steps", type=int, default=None, help="steps per run (default: the scenario's, 120)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
-    p.add_argument("--out", default="out/compare", help="output directory (default out/compare)")
-    p.add_argument("--strategies", default=None, help=f"comma-separated subset of: {', '.join(STRATEGIES)} (default: all of "
-                        f"these), and the compare-only {', '.join(ORACLES)} (know the true source)")
-    p.add_argument("--estimator", default="graph", help="graph (GTSAM iSAM2, default) or implicit (pseudo-linear)")
+    p.add_argument("--out", default="out/compare",
+                   help="output directory (default out/compare); an earlier comparison's files in it are replaced, "
+                        "other files are left alone")
+    p.add_argument("--strategies", default=None,
+                   help=f"comma-separated subset of: {', '.join(STRATEGIES)} (default, or all: all of these), and the "
+                        f"compare-only {', '.join(ORACLES)} (know the true source), e.g. all,oracle-d")
+    p.add_argument("--estimator", default=None, help="graph (GTSAM iSAM2, default) or implicit (pseudo-linear)")
     p.add_argument("--seed", type=int, default=None, help="base seed (default 0; not with --seeds)")
     p.add_argument("--grid", default=None, metavar="FILE",
                    help="a grid file (TOML): strategies x scenarios in one run, OUT/<scenario>/ each and "
-                        "OUT/grid.md, grid.json, grid.png; the file's settings replace --runs, --steps, "
-                        "--strategies, --seed, --estimator, --candidates, --baseline, --no-guard")
+                        "OUT/grid.md, grid.json, grid.png; --runs, --steps, --strategies, --seed, --estimator, "
+                        "--candidates, --baseline, --no-guard fill the keys the file leaves out (one the file "
+                        "sets otherwise is an error); not with --scenario or --seeds")
     p.add_argument("--seeds", default=None,
                    help="comma-separated seeds: one comparison per seed in OUT/seed-N and OUT/seeds.md side by side")
-    p.add_argument("--candidates", type=int, default=360,
-                   help="candidate headings per plan (default 360; at least 3, the planner's minimum)")
+    p.add_argument("--candidates", type=int, default=None,
+                   help=f"candidate headings per plan (default {DEFAULT_CANDIDATES}; at least 3, the planner's "
+                        "minimum)")
     p.add_argument("--baseline", default=None,
                    help=f"rule every strategy is paired against, one of --strategies (default {REFERENCE}, the "
                         "paper's classical design, when among them; else no pairing)")
@@ -323,6 +477,30 @@ def run(args) -> int:
         return _run(args)
 
 
+#: a grid file's key -> the flag that may fill it (sim.grid.GRID_KEYS)
+GRID_FLAGS = {"runs": "--runs", "steps": "--steps", "strategies": "--strategies", "seed": "--seed",
+              "estimator": "--estimator", "candidates": "--candidates", "baseline": "--baseline", "guard": "--no-guard"}
+
+
+def grid_overrides(args) -> dict:
+    """The grid keys the command line sets (:data:`GRID_FLAGS`), as the grid file would write
+    them; ConfigError for --scenario and --seeds, which a grid cannot take."""
+    why = {"--scenario": "the grid file lists its scenarios",
+           "--seeds": "a grid runs one seed (its seed key, or --seed)"}
+    for flag, value in (("--scenario", args.scenario), ("--seeds", args.seeds)):
+        if value is not None:
+            raise ConfigError(f"{flag} cannot be combined with --grid: {why[flag]}")
+    given = {"runs": args.runs, "steps": args.steps, "seed": args.seed, "estimator": args.estimator,
+             "candidates": args.candidates, "baseline": args.baseline,
+             "strategies": None if args.strategies is None else list(named_strategies(args.strategies)),
+             "guard": False if args.no_guard else None}
+    return {k: v for k, v in given.items() if v is not None}
+
+
+def _command() -> str | None:
+    return "robustloc compare " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["compare"] else None
+
+
 def _run(args) -> int:
     if not kernel_loaded():
         print("warning: the planner's compiled kernel is not built (pip install -e . builds it): "
@@ -331,24 +509,25 @@ def _run(args) -> int:
         from robustloc.sim.grid import compare_grid
 
         result, _ = compare_grid(args.grid, out=args.out, jobs=args.jobs, figures=not args.no_figures,
-                                 progress=not args.quiet and sys.stderr.isatty(),
-                                 command="robustloc compare " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["compare"]
-                                 else None)
+                                 progress=not args.quiet and sys.stderr.isatty(), command=_command(),
+                                 overrides=grid_overrides(args))
         if not args.quiet:
             print(f"wrote {Path(args.out) / 'grid.md'} ({len(result['table'])} scenarios x "
                   f"{len(result['strategies'])} strategies)")
         return 0
     strategies = named_strategies(args.strategies)   # unknown name or none -> ConfigError before any work
-    kwargs = {"runs": args.runs, "steps": args.steps, "strategies": strategies, "estimator": args.estimator,
-              "jobs": args.jobs, "guard": not args.no_guard, "candidates": args.candidates, "baseline": args.baseline,
-              "progress": not args.quiet and sys.stderr.isatty(), "figures": not args.no_figures,
-              "command": "robustloc compare " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["compare"] else None}
+    kwargs = {"runs": DEFAULT_RUNS if args.runs is None else args.runs, "steps": args.steps, "strategies": strategies,
+              "estimator": "graph" if args.estimator is None else args.estimator, "jobs": args.jobs, "guard": not args.no_guard,
+              "candidates": DEFAULT_CANDIDATES if args.candidates is None else args.candidates,
+              "baseline": args.baseline, "progress": not args.quiet and sys.stderr.isatty(),
+              "figures": not args.no_figures, "command": _command()}
+    scenario = "paper-2016" if args.scenario is None else args.scenario
     if args.seeds is not None:
-        results = compare_seeds(args.scenario, seeds=_seed_list(args.seeds), out=args.out, **kwargs)
+        results = compare_seeds(scenario, seeds=_seed_list(args.seeds), out=args.out, **kwargs)
         if not args.quiet:
             print(f"wrote {Path(args.out) / 'seeds.md'} ({len(results)} seeds)")
         return 0
-    result = compare(args.scenario, seed=args.seed or 0, out=args.out, **kwargs)
+    result = compare(scenario, seed=args.seed or 0, out=args.out, **kwargs)
     if not args.quiet:
         print(f"wrote {result.csv_path.parent} in {result.wall_seconds:.1f} s")
         c = result.summary["claims"].get("best_30_percent_lower")
@@ -361,5 +540,6 @@ def _run(args) -> int:
     return 0
 
 
-__all__ = ["CompareConfig", "CompareResult", "compare", "compare_seeds", "csv_text", "project_log_level", "register",
-           "run", "run_all", "run_specs"]
+__all__ = ["GRID_FLAGS", "OUTPUT_FILES", "CompareConfig", "CompareResult", "check_output_dir", "clear_previous_outputs",
+           "compare", "compare_config", "compare_seeds", "csv_text", "grid_overrides", "make_output_dir",
+           "previous_outputs", "project_log_level", "register", "run", "run_all", "run_specs"]

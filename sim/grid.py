@@ -2,7 +2,7 @@
 
 The grid file (TOML) names the scenarios and the strategies and the comparison's settings::
 
-    strategies = ["identification-d", "expected-d", "oracle-d"]   # rule names, oracle-d allowed
+    strategies = ["identification-d", "expected-d", "oracle-d"]   # rule names, oracle-d allowed; "all" = the 19 rules
     scenarios = ["paper-2016", "student-t", "far-5x-paper", "scenarios/far-source.toml"]
     runs = 40                 # per strategy and scenario
     steps = 120               # optional: default each scenario's own run length
@@ -18,7 +18,15 @@ runs) or a .toml scenario file, relative to the grid file's folder. Each scenari
 comparison (:func:`robustloc.sim.compare.compare`) goes to ``OUT/<scenario>/``; then
 ``OUT/grid.md``, ``OUT/grid.json`` and ``OUT/grid.png`` hold one table and one figure: rows
 scenario, columns strategy, each cell the paired median error ratio to the baseline at the
-last step with its verdict, the divergent runs and the NEES.
+last step with its verdict, the divergent runs and the NEES (no baseline: the median error, no
+grid.png). The scenario's name is its folder: one path component (``check_folder_name``), no
+two alike but for letter case.
+
+The command line fills what the file leaves out: ``--runs``, ``--steps``, ``--strategies``,
+``--seed``, ``--estimator``, ``--candidates``, ``--baseline`` and ``--no-guard`` give their
+keys (``sim.compare.GRID_FLAGS``) when the file has none, and are a ConfigError when the
+file sets the key to another value; ``--scenario`` and ``--seeds`` are refused with a grid.
+Every scenario's arguments and output folder are checked before the first run.
 """
 
 from __future__ import annotations
@@ -29,9 +37,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from robustloc.errors import ConfigError
-from robustloc.sim.compare import ESTIMATORS, CompareResult, compare
+from robustloc.sim.compare import (DEFAULT_CANDIDATES, ESTIMATORS, GRID_FILES, GRID_FLAGS, CompareResult,
+                                   check_output_dir, compare, compare_config, make_output_dir, named_strategies)
 from robustloc.sim.report import ALPHA, AWARE_FAMILIES, REFERENCE, runs_text, too_few_runs
-from robustloc.sim.scenarios import Scenario, load_scenario
+from robustloc.sim.scenarios import Scenario, check_folder_name, load_scenario
 from robustloc.sim.strategies import family, parse_strategies
 
 #: keys of a grid file
@@ -49,12 +58,28 @@ class Grid:
     seed: int = 0
     guard: bool = True
     estimator: str = "graph"
-    candidates: int = 360
+    candidates: int = DEFAULT_CANDIDATES
     baseline: str | None = None     # None: identification-d when listed, else no pairing
 
 
-def load_grid(path: str | Path) -> Grid:
-    """Read and check a grid file (module docstring); ConfigError naming the file otherwise."""
+def _same(key: str, a, b) -> bool:
+    """Whether a grid key's value in the file (``a``) and on the command line (``b``) agree."""
+    if key == "strategies":
+        listed = isinstance(a, list) and all(isinstance(n, str) for n in a)
+        return listed and named_strategies(",".join(a)) == named_strategies(",".join(b))
+    if key == "baseline":
+        return parse_strategies(a) == parse_strategies(b)
+    return type(a) is type(b) and a == b
+
+
+def load_grid(path: str | Path, overrides: dict | None = None) -> Grid:
+    """Read and check a grid file (module docstring); ConfigError naming the file otherwise.
+
+    ``overrides``: grid keys the command line gives (``sim.compare.GRID_FLAGS``): each fills
+    a key the file leaves out; one the file sets to another value is a ConfigError naming
+    the flag. A scenario's name must name its output folder
+    (:func:`robustloc.sim.scenarios.check_folder_name`), and no two may be the same folder
+    (names equal but for letter case count as the same, as on a case-insensitive disk)."""
     path = Path(path)
     try:
         with path.open("rb") as fh:
@@ -66,11 +91,24 @@ def load_grid(path: str | Path) -> Grid:
     unknown = sorted(set(data) - set(GRID_KEYS))
     if unknown:
         raise ConfigError(f"grid file {path}: unknown keys {', '.join(unknown)}; known: {', '.join(GRID_KEYS)}")
+    try:
+        for key, value in (overrides or {}).items():
+            if key not in GRID_KEYS or key == "scenarios":
+                raise ConfigError(f"{key} is not a setting the command line can give a grid")
+            if key in data and not _same(key, data[key], value):
+                flag = GRID_FLAGS[key]
+                given = "" if key == "guard" else f" {','.join(value) if key == 'strategies' else value}"
+                raise ConfigError(f"it sets {key} = {_toml(data[key])} and {flag}{given} says otherwise: set it in "
+                                  f"one place (the grid file, or {flag} with {key} left out of the file)")
+            data[key] = data.get(key, value)
+    except ConfigError as exc:
+        raise ConfigError(f"grid file {path}: {exc}") from None
     names = data.get("scenarios")
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
         raise ConfigError(f"grid file {path}: scenarios must be a non-empty list of names or .toml paths")
     strategies = data.get("strategies")
-    if not isinstance(strategies, list) or not strategies or not all(isinstance(n, str) for n in strategies):
+    if not isinstance(strategies, list) or not strategies or not all(isinstance(n, str) and n.strip()
+                                                                     for n in strategies):
         raise ConfigError(f"grid file {path}: strategies must be a non-empty list of rule names")
     scenarios = []
     for n in names:
@@ -79,8 +117,13 @@ def load_grid(path: str | Path) -> Grid:
             scenarios.append(load_scenario(where))
         except ConfigError as exc:
             raise ConfigError(f"grid file {path}: {exc}") from None
-    if len({s.name for s in scenarios}) != len(scenarios):
-        raise ConfigError(f"grid file {path}: two scenarios share a name")
+        check_folder_name(scenarios[-1].name, f"grid file {path}: scenario {n}")
+    folders: dict[str, int] = {}
+    for i, scn in enumerate(scenarios):
+        first = folders.setdefault(scn.name.casefold(), i)
+        if first != i:
+            raise ConfigError(f"grid file {path}: scenarios {names[first]} and {names[i]} would share the output "
+                              f"folder {scn.name!r}: give one of them another name")
     estimator = data.get("estimator", "graph")
     if estimator not in ESTIMATORS:
         raise ConfigError(f"grid file {path}: estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
@@ -92,7 +135,7 @@ def load_grid(path: str | Path) -> Grid:
         if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
             raise ConfigError(f"grid file {path}: {key} must be an integer, got {v!r}")
     try:
-        strategies = parse_strategies(",".join(strategies))
+        strategies = named_strategies(",".join(strategies))
         baseline = parse_strategies(data["baseline"])[0] if "baseline" in data else None
     except ConfigError as exc:
         raise ConfigError(f"grid file {path}: {exc}") from None
@@ -100,17 +143,28 @@ def load_grid(path: str | Path) -> Grid:
         raise ConfigError(f"grid file {path}: baseline {baseline} is not among the strategies")
     baseline = baseline or (REFERENCE if REFERENCE in strategies else None)
     return Grid(tuple(scenarios), strategies, runs=data.get("runs", 40), steps=data.get("steps"),
-                seed=data.get("seed", 0), guard=guard, estimator=estimator, candidates=data.get("candidates", 360),
-                baseline=baseline)
+                seed=data.get("seed", 0), guard=guard, estimator=estimator,
+                candidates=data.get("candidates", DEFAULT_CANDIDATES), baseline=baseline)
 
 
-def _cell(summary: dict, name: str) -> dict:
-    """One cell: the strategy's paired ratio to the baseline at the last step, divergent runs, NEES."""
+def _toml(v) -> str:
+    """A grid value as the file writes it."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    return json.dumps(v) if isinstance(v, str) else repr(v)
+
+
+def _cell(summary: dict, name: str, baseline: str | None) -> dict:
+    """One cell: the strategy's paired ratio to the baseline at the last step, divergent runs, NEES
+    (verdict "baseline" for the baseline itself, "unpaired" for every strategy of a grid without one)."""
     last = summary["checkpoints"][-1]
     e = summary["strategies"][name]
     p = e.get("paired", {}).get(last)
     cell = {"median_error": e["median_error"][last], "divergent_runs": e["divergent_runs"], "nees": e["nees"],
-            "ratio": None, "ratio_ci": [None, None], "verdict": "baseline", "win_rate": None}
+            "ratio": None, "ratio_ci": [None, None], "verdict": "baseline" if name == baseline else "unpaired",
+            "win_rate": None}
     if p is not None:
         cell.update(ratio=p["median_ratio"], ratio_ci=p["median_ratio_ci"], verdict=p["verdict"],
                     win_rate=p["win_rate"])
@@ -158,20 +212,24 @@ def _f(v, nd=3):
 def grid_markdown(result: dict, command: str) -> str:
     """grid.md: one table (rows scenario, columns strategy) and the per-scenario claims."""
     strategies, baseline = result["strategies"], result["baseline"]
+    cell = (f"Cell: the paired median per-run error ratio to {baseline} at the last step [bootstrap "
+            "95 % CI], **bold** when the verdict is significant (CI excludes 1 and Holm-adjusted Wilcoxon "
+            "p < 0.05; ↓ lower error, ↑ higher), then divergent runs and the NEES (2 = consistent)."
+            if baseline is not None else
+            "No baseline among the strategies, so nothing is paired and there is no grid.png. Cell: the median "
+            "error at the last step, then divergent runs and the NEES (2 = consistent).")
     lines = [f"# Criterion comparison grid — {len(result['table'])} scenarios x {len(strategies)} strategies", "",
              f"Command: `{command}`", "",
              (f"{runs_text(result['runs'])} per strategy and scenario, seed {result['seed']}, {result['estimator']} "
-              f"estimator, trap guard {'on' if result['guard'] else 'off'}; each scenario's full summary in its "
-              f"folder. Cell: the paired median per-run error ratio to {baseline} at the last step [bootstrap "
-              "95 % CI], **bold** when the verdict is significant (CI excludes 1 and Holm-adjusted Wilcoxon "
-              "p < 0.05; ↓ lower error, ↑ higher), then divergent runs and the NEES (2 = consistent)."), "",
+              f"estimator, trap guard {'on' if result['guard'] else 'off'}, {result['candidates']} candidate "
+              f"headings; each scenario's full summary in its folder. {cell}"), "",
              "| scenario | " + " | ".join(strategies) + " |", "|---|" + "---|" * len(strategies)]
     for scn, cells in result["table"].items():
         row = []
         for s in strategies:
             c = cells[s]
             if c["ratio"] is None:
-                txt = f"baseline, {_f(c['median_error'], 4)} m"
+                txt = f"{'baseline, ' if s == baseline else ''}{_f(c['median_error'], 4)} m"
             else:
                 txt = f"{_f(c['ratio'])} [{_f(c['ratio_ci'][0])}, {_f(c['ratio_ci'][1])}]"
                 if c["verdict"] != "not significant":
@@ -201,29 +259,43 @@ def grid_markdown(result: dict, command: str) -> str:
 
 
 def compare_grid(path: str | Path, *, out: str | Path = "out/grid", jobs: int = 1, progress: bool = False,
-                 figures: bool = True, command: str | None = None) -> tuple[dict, list[CompareResult]]:
+                 figures: bool = True, command: str | None = None,
+                 overrides: dict | None = None) -> tuple[dict, list[CompareResult]]:
     """Run every scenario of the grid file ``path`` (one :func:`compare` each, in ``out/<scenario>``)
-    and write ``grid.md``, ``grid.json`` and (``figures``) ``grid.png`` to ``out``."""
-    grid = load_grid(path)
+    and write ``grid.md``, ``grid.json`` and (``figures``, and a baseline) ``grid.png`` to ``out``.
+
+    ``overrides``: settings the command line gives (:func:`load_grid`). Every scenario's
+    arguments and every output folder are checked before the first run; an earlier
+    comparison's outputs in ``out`` are then removed (``sim.compare.clear_previous_outputs``)."""
+    grid = load_grid(path, overrides)
     out = Path(out)
     cmd = command or f"robustloc compare --grid {path} --out {out}"
+    settings = {"runs": grid.runs, "steps": grid.steps, "strategies": grid.strategies, "estimator": grid.estimator,
+                "seed": grid.seed, "jobs": jobs, "guard": grid.guard, "candidates": grid.candidates,
+                "baseline": grid.baseline}
+    for scn in grid.scenarios:
+        try:
+            compare_config(scn, **settings)
+        except ConfigError as exc:
+            raise ConfigError(f"grid file {path}: scenario {scn.name}: {exc}") from None
+        check_output_dir(out / scn.name)
+    make_output_dir(out)
     results = []
     for scn in grid.scenarios:
-        results.append(compare(scn, runs=grid.runs, steps=grid.steps, strategies=grid.strategies,
-                               estimator=grid.estimator, seed=grid.seed, jobs=jobs, out=out / scn.name,
-                               guard=grid.guard, candidates=grid.candidates, progress=progress, figures=figures,
-                               command=f"{cmd}  [scenario {scn.name}]", baseline=grid.baseline))
-    table = {r.summary["scenario"]: {s: _cell(r.summary, s) for s in grid.strategies} for r in results}
+        results.append(compare(scn, out=out / scn.name, progress=progress, figures=figures,
+                               command=f"{cmd}  [scenario {scn.name}]", **settings))
+    table = {r.summary["scenario"]: {s: _cell(r.summary, s, grid.baseline) for s in grid.strategies} for r in results}
     result = {"strategies": list(grid.strategies), "baseline": grid.baseline, "runs": grid.runs, "seed": grid.seed,
-              "estimator": grid.estimator, "guard": grid.guard,
+              "estimator": grid.estimator, "guard": grid.guard, "candidates": grid.candidates,
               "steps": {r.summary["scenario"]: r.summary["steps"] for r in results},
               "table": table, "claims": grid_claims(table, grid.baseline, grid.runs)}
-    (out / "grid.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    (out / "grid.md").write_text(grid_markdown(result, cmd), encoding="utf-8")
-    if figures:
+    grid_json, grid_md, grid_png = (out / n for n in GRID_FILES)
+    grid_json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    grid_md.write_text(grid_markdown(result, cmd), encoding="utf-8")
+    if figures and grid.baseline is not None:
         from robustloc.sim.plots import grid_figure, save_figure
 
-        save_figure(grid_figure(result, cmd), out / "grid.png")
+        save_figure(grid_figure(result, cmd), grid_png)
     return result, results
 
 

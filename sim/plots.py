@@ -12,7 +12,8 @@ One map convention for every plan view, as a map: east (world y) to the right, n
   runs it is unobservable and the line has a gap);
 - ``paired.png``: the per-run error ratio to the baseline at each checkpoint (median with
   its paired bootstrap 95 % CI), filled where the difference is significant;
-- ``difference.png``: the same for the per-run error difference, m;
+- ``difference.png``: the same for the per-run error difference, m (these two only when
+  there is a baseline);
 - ``crlb.png``: the Cramér–Rao bound of the driven paths and RMSE / √tr CRLB.
 
 Each figure names the command that produced it and the date. matplotlib is imported only
@@ -419,20 +420,29 @@ def save_figure(fig, path: Path) -> Path:
     return Path(path)
 
 
+#: every figure file a comparison may write, in the order written
+FIGURE_NAMES = ("trajectories.png", "error.png", "paired.png", "difference.png", "crlb.png")
+#: the figures of the paired comparison: written only when there is a baseline
+PAIRED_FIGURES = ("paired.png", "difference.png")
+
+
 def write_figures(out: Path, config, data, summary, command: str | None = None) -> tuple[Path, ...]:
-    """Write trajectories.png, error.png, paired.png, difference.png and crlb.png into ``out``;
-    returns their paths.
+    """Write :data:`FIGURE_NAMES` into ``out`` (without a baseline, summary.json's ``baseline``
+    null, not the :data:`PAIRED_FIGURES`: nothing is paired); returns their paths.
 
     ``data``: strategy -> column -> (runs, steps) array (:func:`robustloc.sim.report.arrays`)."""
-    figures = (("trajectories.png", trajectories_figure(config, data, summary, command)),
-               ("error.png", error_figure(config, data, summary, command)),
-               ("paired.png", paired_figure(config, summary, command)),
-               ("difference.png", paired_figure(config, summary, command, "difference")),
-               ("crlb.png", crlb_figure(config, data, summary, command)))
-    return tuple(save_figure(fig, Path(out) / name) for name, fig in figures)
+    draw = {"trajectories.png": lambda: trajectories_figure(config, data, summary, command),
+            "error.png": lambda: error_figure(config, data, summary, command),
+            "paired.png": lambda: paired_figure(config, summary, command),
+            "difference.png": lambda: paired_figure(config, summary, command, "difference"),
+            "crlb.png": lambda: crlb_figure(config, data, summary, command)}
+    names = [n for n in FIGURE_NAMES if summary.get("baseline") is not None or n not in PAIRED_FIGURES]
+    return tuple(save_figure(draw[name](), Path(out) / name) for name in names)
 
 
 __all__ = [
+    "FIGURE_NAMES",
+    "PAIRED_FIGURES",
     "colours",
     "crlb_figure",
     "error_figure",

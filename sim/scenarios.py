@@ -48,6 +48,7 @@ and ``robustloc compare --grid`` run the same scenarios.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, fields, replace
 from functools import cached_property
 from pathlib import Path
@@ -271,6 +272,23 @@ CASES: dict[str, Case] = {c.name: c for c in [
 ]}
 
 
+#: the :data:`CASES` :func:`load_scenario` takes by name (one bearing a step), for the commands' help
+RUNNABLE_CASES: tuple[str, ...] = tuple(n for n, c in CASES.items() if c.per_pose == 1 and n not in PRESETS)
+
+#: a scenario name that can name a folder (``robustloc compare --grid`` writes OUT/<name>/):
+#: one path component of letters, digits and ``. _ + -``, a letter, digit or ``_`` first, at
+#: most 100 characters (so never "", ".", "..", an absolute path or one with a separator)
+FOLDER_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._+-]{0,99}")
+
+
+def check_folder_name(name, where: str) -> str:
+    """``name`` when it matches :data:`FOLDER_NAME`; else ConfigError naming ``where``."""
+    if not isinstance(name, str) or FOLDER_NAME.fullmatch(name) is None:
+        raise ConfigError(f"{where}: scenario name {name!r} cannot name an output folder: use one path component "
+                          "of letters, digits and . _ + - (a letter, digit or _ first, at most 100 characters)")
+    return name
+
+
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """A preset or a :data:`CASES` name, or a TOML file (keys as in the module docstring)."""
     if str(name_or_path) in CASES and str(name_or_path) not in PRESETS:
@@ -279,7 +297,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             raise ConfigError(f"scenario {case.name!r} takes {case.per_pose} bearings a pose, an estimator-grid "
                               "case (benchmarks/estimator_grid.py); a comparison run takes one a step")
         return case.scenario
-    path = scenario_path(name_or_path, {**PRESETS, **CASES})
+    path = scenario_path(name_or_path, (*PRESETS, *RUNNABLE_CASES))   # the names, for its error message
     if path is None:
         return PRESETS[str(name_or_path)]
     data = read_scenario_file(path)

@@ -243,7 +243,9 @@ def test_figures_of_a_comparison_with_nothing_paired_warn_nothing(tmp_path, stra
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         res = compare("paper-2016", runs=1, steps=3, strategies=strategies, out=tmp_path)
-    assert len(res.figures) == 5 and all(p.stat().st_size > 10_000 for p in res.figures)
+    # without a baseline (posterior-d alone) no paired.png / difference.png: nothing to pair with
+    assert len(res.figures) == (5 if strategies == "identification-d" else 3)
+    assert all(p.stat().st_size > 10_000 for p in res.figures)
 
 
 BAD_VALUES = {"step": 0, "step_rel_bound": 1.5, "heading_bound_deg": 400, "bearing_bound_deg": 400,

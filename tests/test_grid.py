@@ -90,3 +90,138 @@ def test_the_off_paper_grid_loads_every_off_paper_scenario():
     assert files <= {s.name for s in grid.scenarios} and len(files) == 17
     near = next(s for s in grid.scenarios if s.name == "near-3")
     assert near.source == (0.0, 0.03) and near.step == 0.01
+
+
+def _grid(tmp_path, text: str, scenarios: dict[str, str] | None = None):
+    for name, body in (scenarios or {}).items():
+        (tmp_path / name).write_text(body)
+    (tmp_path / "g.toml").write_text(text)
+    return tmp_path / "g.toml"
+
+
+def _files(root):
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+ONE = 'strategies = ["identification-d"]\nruns = 2\nsteps = 6\n'
+
+
+@pytest.mark.parametrize("name", ["{tmp}/escape", "", "a/../../b", "dupx/", "..", ".", "-x", "a b"])
+def test_a_scenario_name_that_is_not_one_path_component_is_refused_before_any_run(tmp_path, capsys, name):
+    name = name.format(tmp=tmp_path)
+    g = _grid(tmp_path, ONE + 'scenarios = ["ok.toml", "bad.toml"]\n',
+              {"ok.toml": 'name = "ok"\n', "bad.toml": f"name = {json.dumps(name)}\nsource = [0, 3]\n"})
+    before = _files(tmp_path)
+    assert cli_main(["compare", "--grid", str(g), "--no-figures", "--quiet", "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "scenario bad.toml: scenario name" in err and "cannot name an output folder" in err and "\n" not in err
+    assert _files(tmp_path) == before          # nothing written, in --out or anywhere else
+
+
+def test_two_scenarios_of_one_folder_are_refused_letter_case_too(tmp_path, capsys):
+    g = _grid(tmp_path, ONE + 'scenarios = ["d1.toml", "d2.toml"]\n',
+              {"d1.toml": 'name = "dupx"\nsource = [0, 2]\n', "d2.toml": 'name = "DupX"\nsource = [0, 3]\n'})
+    assert cli_main(["compare", "--grid", str(g), "--no-figures", "--quiet", "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "scenarios d1.toml and d2.toml would share the output folder" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_output_folder_in_the_way_fails_before_the_first_scenario_runs(tmp_path, capsys):
+    g = _grid(tmp_path, ONE + 'scenarios = ["paper-2016", "field-100m"]\n')
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "field-100m").write_text("a file")
+    assert cli_main(["compare", "--grid", str(g), "--no-figures", "--quiet", "--out", str(tmp_path / "out")]) == 1
+    assert "out/field-100m exists and is not a directory" in capsys.readouterr().err
+    assert _files(tmp_path / "out") == ["field-100m"]
+
+
+def test_a_scenario_the_grid_cannot_run_fails_before_the_first_runs(tmp_path, capsys):
+    # steps = 2 is a fine scenario and too short a comparison: the second scenario's, checked first
+    g = _grid(tmp_path, 'strategies = ["identification-d"]\nruns = 2\nscenarios = ["paper-2016", "short.toml"]\n',
+              {"short.toml": 'name = "short"\nsteps = 2\n'})
+    assert cli_main(["compare", "--grid", str(g), "--no-figures", "--quiet", "--out", str(tmp_path / "out")]) == 1
+    assert "scenario short: steps must be an integer >= 3" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+G13 = """
+strategies = ["identification-d", "posterior-d"]
+scenarios = ["paper-2016"]
+steps = 6
+runs = 2
+"""
+
+
+def test_a_flag_fills_what_the_grid_file_leaves_out(tmp_path):
+    g = _grid(tmp_path, G13)
+    out = tmp_path / "out"
+    assert cli_main(["compare", "--grid", str(g), "--no-guard", "--estimator", "implicit", "--candidates", "7",
+                     "--seed", "7", "--baseline", "posterior-d", "--runs", "2", "--no-figures", "--quiet",
+                     "--out", str(out)]) == 0
+    summary = json.loads((out / "paper-2016" / "summary.json").read_text())
+    assert (summary["estimator"], summary["guard"], summary["candidates"], summary["seed"], summary["runs"],
+            summary["baseline"]) == ("implicit", False, 7, 7, 2, "posterior-d")
+    md = (out / "grid.md").read_text()
+    assert "2 runs per strategy and scenario, seed 7, implicit estimator, trap guard off, 7 candidate headings" in md
+    assert json.loads((out / "grid.json").read_text())["candidates"] == 7
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--runs", "3"], "it sets runs = 2 and --runs 3 says otherwise: set it in one place"),
+    (["--steps", "9"], "it sets steps = 6 and --steps 9 says otherwise"),
+    (["--strategies", "posterior-d"], 'it sets strategies = ["identification-d", "posterior-d"] and --strategies '
+                                      "posterior-d says otherwise"),
+    (["--seeds", "0,1"], "--seeds cannot be combined with --grid"),
+    (["--scenario", "field-100m"], "--scenario cannot be combined with --grid: the grid file lists its scenarios"),
+])
+def test_a_flag_the_grid_file_contradicts_is_one_line_naming_it(tmp_path, capsys, argv, says):
+    g = _grid(tmp_path, G13)
+    assert cli_main(["compare", "--grid", str(g), *argv, "--no-figures", "--quiet", "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert says in err and "\n" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_guard_flag_against_the_file_and_an_agreeing_flag(tmp_path):
+    with pytest.raises(ConfigError, match="it sets guard = true and --no-guard says otherwise"):
+        load_grid(_grid(tmp_path, G13 + "guard = true\n"), {"guard": False})
+    grid = load_grid(_grid(tmp_path, G13), {"runs": 2, "strategies": ["Identification-D", "posterior-d"]})
+    assert grid.runs == 2 and grid.strategies == ("identification-d", "posterior-d")
+
+
+def test_strategies_from_the_command_line_and_a_scenario_listed_twice(tmp_path, capsys):
+    g = _grid(tmp_path, 'scenarios = ["paper-2016"]\nruns = 2\nsteps = 6\n')
+    assert load_grid(g, {"strategies": ["posterior-d"]}).strategies == ("posterior-d",)
+    with pytest.raises(ConfigError, match="strategies must be a non-empty list"):
+        load_grid(g)
+    twice = _grid(tmp_path, ONE + 'scenarios = ["paper-2016", "paper-2016"]\n')
+    with pytest.raises(ConfigError, match="scenarios paper-2016 and paper-2016 would share the output folder"):
+        load_grid(twice)
+    with pytest.raises(ConfigError, match=r"it sets strategies = 5 and --strategies posterior-d says otherwise"):
+        load_grid(_grid(tmp_path, 'strategies = 5\nscenarios = ["paper-2016"]\n'), {"strategies": ["posterior-d"]})
+
+
+def test_every_grid_setting_but_the_scenarios_has_its_flag():
+    from robustloc.sim.compare import GRID_FLAGS
+    from robustloc.sim.grid import GRID_KEYS
+
+    assert set(GRID_FLAGS) == set(GRID_KEYS) - {"scenarios"}
+
+
+def test_all_in_a_grid_file_is_every_rule(tmp_path):
+    from robustloc.sim.strategies import STRATEGIES
+
+    grid = load_grid(_grid(tmp_path, 'strategies = ["all", "oracle-d"]\nscenarios = ["paper-2016"]\n'))
+    assert grid.strategies == STRATEGIES + ("oracle-d",)
+
+
+def test_a_grid_without_a_baseline_pairs_nothing_and_says_so(tmp_path):
+    g = _grid(tmp_path, 'strategies = ["posterior-d"]\nscenarios = ["paper-2016"]\nruns = 2\nsteps = 6\n')
+    result, _ = compare_grid(g, out=tmp_path / "out", figures=True)
+    out = tmp_path / "out"
+    assert result["baseline"] is None and result["table"]["paper-2016"]["posterior-d"]["verdict"] == "unpaired"
+    md = (out / "grid.md").read_text()
+    assert "None" not in md and "No baseline among the strategies" in md and "baseline," not in md
+    assert not (out / "grid.png").exists()
+    assert not (out / "paper-2016" / "paired.png").exists() and (out / "paper-2016" / "error.png").is_file()
