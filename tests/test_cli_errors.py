@@ -38,7 +38,7 @@ UNKNOWN_JSON5 = '{ mode: "peer", bogus: 3 }\n'
     (["replay", "--every", "-3", "nowhere.db"], "--every"),
     (["replay", "{tmp}/nowhere.db"], "not found"),
     (["demo", "--steps", "-5", "--out", "{tmp}/out"], "--steps"),
-    (["demo", "--max-steps", "0", "--out", "{tmp}/out"], "--steps"),
+    (["demo", "--max-steps", "0", "--out", "{tmp}/out"], "--max-steps must be a positive integer in a demo"),
     (["demo", "--out", "{tmp}/afile/x"], "in the way"),
     (["demo", "--criterion", "greedy-d", "--out", "{tmp}/out"], "unknown rule"),
     (["demo", "--criterion", "oracle-d", "--out", "{tmp}/out"], "true source"),
