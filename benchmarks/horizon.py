@@ -3,8 +3,8 @@
     python benchmarks/horizon.py [--runs 20] [--seed 0] [--horizons 20,60] [--rule expected-d]
 
 Runs ``--rule`` (a look-ahead or expected rule, trap guard off) on paper-2016 with its leg
-of ``graphs.policy.LOOKAHEAD_HORIZON`` bearings set to each of ``--horizons`` in turn (a
-diagnostic: a rule name fixes the horizon everywhere else), paired run by run with
+of ``graphs.policy.Rule.horizon`` bearings set to each of ``--horizons`` in turn
+(``RunSpec.horizon``; a diagnostic: a rule name fixes the horizon everywhere else), paired run by run with
 identification-d under the same noise (``sim.compare_run.simulate_run``, seed ``[seed, run]``).
 One JSON line per horizon: the median per-run error ratio at the last step with its
 bootstrap 95 % CI, the win rate, divergent runs (final error > 0.5 m), the mean NEES and the
@@ -20,6 +20,7 @@ import sys
 
 import numpy as np
 
+from robustloc.errors import RobustlocError
 from robustloc.graphs import policy
 from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
 from robustloc.sim.scenarios import load_scenario
@@ -40,13 +41,20 @@ def main(argv=None) -> int:
     ap.add_argument("--horizons", default="20,60")
     ap.add_argument("--rule", default="expected-d")
     args = ap.parse_args(argv)
+    try:        # every horizon a rule takes, before any work
+        horizons = [int(t) for t in args.horizons.split(",")]
+        for h in horizons:
+            policy.parse_rule(args.rule, guard=False, horizon=h)
+    except (ValueError, RobustlocError) as exc:
+        ap.error(f"--rule {args.rule} --horizons {args.horizons}: {exc}")
+    if args.runs < 1 or args.steps < 1:
+        ap.error("--runs and --steps must be at least 1")
     scn = load_scenario("paper-2016")
     base = np.array([final(RunSpec(scn, "identification-d", "graph", i, args.seed, args.steps, False))[0]
                      for i in range(args.runs)])
-    rng = np.random.default_rng(0)
-    for h in (int(t) for t in args.horizons.split(",")):
-        policy.LOOKAHEAD_HORIZON = h
-        res = np.array([final(RunSpec(scn, args.rule, "graph", i, args.seed, args.steps, False))
+    for h in horizons:
+        rng = np.random.default_rng(0)      # each horizon's bootstrap its own: a row does not depend on the order
+        res = np.array([final(RunSpec(scn, args.rule, "graph", i, args.seed, args.steps, False, horizon=h))
                         for i in range(args.runs)])
         p = paired_comparison(res[:, 0], base, rng)
         nees = res[:, 1][np.isfinite(res[:, 1])]

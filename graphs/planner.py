@@ -741,6 +741,10 @@ def scorer_for(base, horizon: int, lookahead):
     return score
 
 
+#: the longest horizon (bearings scored ahead) a plan takes
+MAX_HORIZON = 1000
+
+
 def plan_heading(state: PlannerState, criterion="uncertainty-d", candidates: int = 360, refine: bool = True,
                  guard: TrapGuard | None = None, horizon: int = 1, expectation: bool = False,
                  block: int = 1) -> PlanResult:
@@ -777,8 +781,8 @@ def plan_with_scorer(state, criterion, candidates, refine, guard, scorer, horizo
     guard = DEFAULT_GUARD if guard is None else guard
     if not isinstance(guard, TrapGuard):
         raise InputError("guard must be a TrapGuard")
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= 1000:
-        raise InputError(f"horizon must be an integer in 1..1000, got {horizon!r}")
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= MAX_HORIZON:
+        raise InputError(f"horizon must be an integer in 1..{MAX_HORIZON}, got {horizon!r}")
     headings = candidate_headings(candidates)
     used, sigma_max, info = _guard_setup(state, crit, guard)
     heading, score, scores, n_allowed, fallback = _choose(state, used, headings, guard, sigma_max, scorer, refine)

@@ -12,14 +12,15 @@ Rule names (:func:`parse_rule`), accepted alike by ``compare --strategies``,
 - ``<family>-<name>`` with family ``identification`` (criteria of J_x, eq. 14, maximised),
   ``uncertainty`` (criteria of the paper's U, eq. 15), ``posterior`` (criteria of the factor
   graph's source marginal, predicted one step) or ``lookahead`` (posterior criteria after
-  :data:`LOOKAHEAD_HORIZON` bearings along a straight leg) or ``expected`` (the same leg
+  ``Rule.horizon`` bearings along a straight leg, :data:`LOOKAHEAD_HORIZON` unless the rule says otherwise) or ``expected`` (the same leg
   with its odometry noise and the robot-source correlation carried, the criterion expected
   over sigma points of the robot-source relative position; never guarded:
   graphs.planner.expected_scores) or ``adaptive`` (the expected leg, grown to the steps
   left in the mission as the range is resolved and scored in blocks,
   graphs.planner.adaptive_leg; before it can plan it approaches at :func:`approach_angle`; never
   guarded), and name ``d``, ``cond``, ``e`` or ``a`` (graphs.criteria). A rule name fixes
-  the horizon (the adaptive family's from the estimate and ``Knowledge.steps_left``).
+  the horizon (the adaptive family's from the estimate and ``Knowledge.steps_left``); only
+  ``Rule(..., horizon=H)`` (a diagnostic: benchmarks/horizon.py) sets another.
 - ``paper-uncertainty-d``: the paper's rule as published (§3.2, eq. 15): O1 of U with
   ``n_k = [sin m_k, -cos m_k, -rho_k, 1]``, i.e. unit, unscaled errors on each position
   component, bearing and residual, greedy and never guarded (:data:`PAPER_UNSCALED`).
@@ -58,7 +59,7 @@ from robustloc.graphs import planner as _planner
 from robustloc.graphs.criteria import NAMES, parse_criterion
 from robustloc.graphs.guard import DEFAULT_GUARD, NO_GUARD
 from robustloc.graphs.models import MotionNoise, azimuth, wrap_angle
-from robustloc.graphs.planner import EXPECTATION_HYPOTHESES, PlannerState, adaptive_leg, plan_heading
+from robustloc.graphs.planner import EXPECTATION_HYPOTHESES, MAX_HORIZON, PlannerState, adaptive_leg, plan_heading
 
 #: bearings scored ahead by the lookahead and expected families (graphs.planner.lookahead_scores,
 #: expected_scores)
@@ -105,13 +106,17 @@ class Rule:
     ``guard``: the trap guard on the uncertainty/posterior/lookahead families (the
     identification and expected families ignore it);
     ``candidates``: headings of the planner's grid over (-pi, pi]; ``refine``: local
-    refinement around the grid's best. Build with :func:`parse_rule`.
+    refinement around the grid's best; ``horizon``: bearings scored ahead, None for the
+    family's (LOOKAHEAD_HORIZON for the lookahead, expected and adaptive families, the
+    adaptive one's a block of steps each: planner.adaptive_leg; 1 for the others, which
+    score one bearing and accept no other). Build with :func:`parse_rule`.
     """
 
     name: str
     guard: bool = True
     candidates: int = 360
     refine: bool = True
+    horizon: int | None = None
 
     def __post_init__(self) -> None:
         key = canonical_rule_name(self.name)
@@ -120,18 +125,22 @@ class Rule:
             raise InputError("Rule.guard and Rule.refine must be booleans")
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 3:
             raise InputError(f"Rule.candidates must be an integer >= 3, got {self.candidates!r}")
+        ahead = self.family in AHEAD_FAMILIES
+        h = self.horizon
+        if h is None:
+            h = LOOKAHEAD_HORIZON if ahead else 1
+        elif isinstance(h, bool) or not isinstance(h, int) or not 1 <= h <= MAX_HORIZON:
+            raise InputError(f"Rule.horizon must be None or an integer in 1..{MAX_HORIZON}, got {h!r}")
+        elif not ahead and h != 1:
+            raise InputError(f"{key} scores one bearing ahead: a horizon of {h} needs a "
+                             f"{', '.join(AHEAD_FAMILIES)} rule")
+        object.__setattr__(self, "horizon", h)
 
     @cached_property
     def family(self) -> str:
         """"identification" / "uncertainty" / "posterior" / "lookahead" / "expected" / "adaptive" /
         "paper" / "baseline"."""
         return "baseline" if self.name in BASELINES else self.name.partition("-")[0]
-
-    @cached_property
-    def horizon(self) -> int:
-        """Bearings scored ahead: LOOKAHEAD_HORIZON for the lookahead, expected and adaptive
-        families (the adaptive one's, each a block of steps: planner.adaptive_leg), else 1."""
-        return LOOKAHEAD_HORIZON if self.family in AHEAD_FAMILIES else 1
 
     @cached_property
     def scored_bearings(self) -> int:
@@ -183,16 +192,18 @@ def canonical_rule_name(name) -> str:
 _RULES: dict[tuple, Rule] = {}
 
 
-def parse_rule(name, *, guard: bool = True, candidates: int = 360, refine: bool = True) -> Rule:
-    """``"lookahead-d"`` -> Rule; a Rule passes through unchanged. (Rules are frozen: the
-    same arguments give one shared Rule.)"""
+def parse_rule(name, *, guard: bool = True, candidates: int = 360, refine: bool = True,
+               horizon: int | None = None) -> Rule:
+    """``"lookahead-d"`` -> Rule; a Rule passes through unchanged. ``horizon``: Rule.horizon
+    (None: the family's). (Rules are frozen: the same arguments give one shared Rule.)"""
     if isinstance(name, Rule):
         return name
-    key = (name, guard, candidates, refine)
-    plain = type(name) is str and type(guard) is bool and type(candidates) is int and type(refine) is bool
+    key = (name, guard, candidates, refine, horizon)
+    plain = type(name) is str and type(guard) is bool and type(candidates) is int and type(refine) is bool \
+        and (horizon is None or type(horizon) is int)
     rule = _RULES.get(key) if plain else None
     if rule is None:
-        rule = Rule(name, guard=guard, candidates=candidates, refine=refine)
+        rule = Rule(name, guard=guard, candidates=candidates, refine=refine, horizon=horizon)
         if plain and len(_RULES) < 256:
             _RULES[key] = rule
     return rule

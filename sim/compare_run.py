@@ -78,6 +78,9 @@ class RunSpec:
     #: rule); False ignores them, each vehicle planning as if alone: a measurement of what the
     #: fleet rule is worth (benchmarks/fleet_rule.py), no rule the service runs
     share_targets: bool = True
+    #: the rule's horizon (graphs.policy.Rule.horizon; None: the rule name's): a diagnostic
+    #: (benchmarks/horizon.py), no setting of the comparison
+    horizon: int | None = None
 
 
 @dataclass(frozen=True)
@@ -217,7 +220,8 @@ def simulate_run(spec: RunSpec) -> RunResult:
     frame = scn.sensor_frame
     gonio = [Goniometer(src, frame, st[1]) for st in streams]
     oracle = is_oracle(spec.strategy)
-    rule = None if oracle else parse_rule(spec.strategy, guard=spec.guard, candidates=spec.candidates)
+    rule = None if oracle else parse_rule(spec.strategy, guard=spec.guard, candidates=spec.candidates,
+                                           horizon=spec.horizon)
     initial_range = [float(np.hypot(*(src - u))) for u in u_true]
     est = make_estimator(spec.estimator, EstimatorConfig(bearing_std=scn.bearing_std, motion=motion))
     for v in ids:

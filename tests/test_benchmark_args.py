@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -48,3 +49,25 @@ def test_source_solve_refuses_what_it_cannot_time(args, says):
                        timeout=60)
     assert p.returncode == 2 and p.stdout == ""
     assert p.stderr.strip().splitlines()[-1].startswith(f"source_solve.py: error: {says}") and "Traceback" not in p.stderr
+
+
+def test_horizon_benchmark_runs_each_horizon_it_labels():
+    # each line is its own horizon's runs, whatever the order: the rows differ between
+    # horizons and a row does not depend on where it is listed
+    def rows(horizons):
+        p = subprocess.run([sys.executable, str(BENCHMARKS / "horizon.py"), "--runs", "2", "--steps", "40",
+                            "--horizons", horizons], capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr
+        return {r["horizon"]: r for r in map(json.loads, p.stdout.splitlines())}
+    a, b = rows("20,60"), rows("60,20")
+    assert sorted(a) == [20, 60] and a == b
+    assert (a[20]["median_ratio"], a[20]["final_distance"]) != (a[60]["median_ratio"], a[60]["final_distance"])
+
+
+@pytest.mark.parametrize("args", [["--rule", "posterior-d", "--horizons", "20"], ["--horizons", "20,x"],
+                                  ["--horizons", "0"]])
+def test_horizon_benchmark_refuses_a_horizon_its_rule_cannot_take(args):
+    p = subprocess.run([sys.executable, str(BENCHMARKS / "horizon.py"), *args], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2 and p.stdout == "" and "Traceback" not in p.stderr
+    assert p.stderr.strip().splitlines()[-1].startswith("horizon.py: error: --rule")

@@ -173,6 +173,33 @@ def test_a_planned_decision_carries_the_planners_scored_grid():
     assert next_heading(k, "straight").candidates is None
 
 
+def test_a_rules_horizon_is_its_own_parameter_and_changes_the_decision():
+    """Rule.horizon is a field of the rule (None: the family's LOOKAHEAD_HORIZON), not a
+    module global read through a cache: a rule built after another horizon was used keeps
+    its own, and two horizons plan different legs."""
+    u = np.column_stack([np.linspace(0.0, 0.1, 11), np.zeros(11)])
+    src = np.array([0.0, 1.0])
+    m = azimuth(src, u).reshape(-1)
+    k = _know(positions=u, azimuths=m, current=u[-1], heading=0.0, source=src,
+              joint_cov=np.diag([1e-6, 1e-6, 1e-2, 1e-2]), own_position=u[-1], own_azimuth=float(m[-1]),
+              first_azimuth=float(m[0]), step_index=10)
+    for name in ("lookahead-d", "expected-d"):
+        default = parse_rule(name, guard=False)          # cached first, as a comparison would
+        assert default.horizon == LOOKAHEAD_HORIZON == parse_rule(name, guard=False, horizon=None).horizon
+        long = parse_rule(name, guard=False, horizon=3 * LOOKAHEAD_HORIZON)
+        assert long.horizon == 3 * LOOKAHEAD_HORIZON and long != default
+        assert parse_rule(name, guard=False).horizon == LOOKAHEAD_HORIZON
+        short, far = next_heading(k, default), next_heading(k, long)
+        assert short.mode == far.mode == "plan"
+        assert abs(short.heading - far.heading) > 0.01
+        assert next_heading(k, parse_rule(name, guard=False, horizon=LOOKAHEAD_HORIZON)) == short
+    assert parse_rule("posterior-d", horizon=1).horizon == 1
+    for name, bad in (("posterior-d", 20), ("identification-d", 2), ("expected-d", 0), ("expected-d", 1001),
+                      ("expected-d", True), ("lookahead-d", 2.0)):
+        with pytest.raises(InputError, match="horizon"):
+            parse_rule(name, horizon=bad)
+
+
 def test_identification_is_never_guarded_and_the_guard_binds_the_others():
     k = _know()
     assert next_heading(k, parse_rule("identification-d", guard=True)) == \
