@@ -121,3 +121,15 @@ class TrapGuard:
 #: TrapGuard() and TrapGuard.off(), made once (the planner's defaults; frozen, so shared)
 DEFAULT_GUARD = TrapGuard()
 NO_GUARD = TrapGuard.off()
+
+#: rule families (graphs.policy) the guard never binds: the identification family (the
+#: paper's baseline) and the paper's rule as published run as published; the expected and
+#: adaptive families need none. The uncertainty, posterior and lookahead families are guarded.
+UNGUARDED_FAMILIES = ("identification", "paper", "expected", "adaptive")
+
+
+def default_guard(family: str) -> TrapGuard:
+    """The guard a plan of rule family ``family`` gets when the caller names none (the policy
+    with a rule's guard on, planner.plan_heading with ``guard=None``): NO_GUARD for the
+    UNGUARDED_FAMILIES, else DEFAULT_GUARD."""
+    return NO_GUARD if family in UNGUARDED_FAMILIES else DEFAULT_GUARD

@@ -52,7 +52,7 @@ from robustloc.graphs.criteria import (
     step_covariances,
     uncertainty_parts,
 )
-from robustloc.graphs.guard import DEFAULT_GUARD, TrapGuard
+from robustloc.graphs.guard import TrapGuard, default_guard
 from robustloc.graphs.models import MotionNoise, azimuth_gradient, identification_row, wrap_angle
 
 
@@ -752,7 +752,9 @@ def plan_heading(state: PlannerState, criterion="uncertainty-d", candidates: int
 
     ``criterion``: a Criterion or key like "uncertainty-d"; ``candidates``: grid size over
     (-pi, pi]; ``refine``: finer grids around the best candidate (never worse than the grid
-    best); ``guard``: TrapGuard (default TrapGuard(); TrapGuard.off() for the plain greedy rule);
+    best); ``guard``: TrapGuard (TrapGuard.off() for the plain greedy rule; None: the policy's
+    rule for the family, guard.default_guard: TrapGuard() for the uncertainty and posterior
+    criteria, none for identification criteria or with ``expectation``);
     ``horizon``: for the posterior family, score the source covariance after that many
     steps along each candidate heading (:func:`lookahead_scores`); 1 = greedy one step;
     ``expectation``: with horizon > 1, score that leg by :func:`expected_scores` instead
@@ -767,18 +769,21 @@ def plan_heading(state: PlannerState, criterion="uncertainty-d", candidates: int
     else:
         ahead = expected_scores if expectation else lookahead_scores
     return plan_with_scorer(state, criterion, candidates, refine, guard, scorer_for(candidate_scores, horizon, ahead),
-                 horizon)
+                 horizon, expectation)
 
 
-def plan_with_scorer(state, criterion, candidates, refine, guard, scorer, horizon: int = 1) -> PlanResult:
+def plan_with_scorer(state, criterion, candidates, refine, guard, scorer, horizon: int = 1,
+                     expectation: bool = False) -> PlanResult:
     """:func:`plan_heading` with ``scorer(state, family, headings, names) -> {name: (n,)}`` in
-    place of the fast path (the tests' reference path plans through here)."""
+    place of the fast path (the tests' reference path plans through here); ``expectation``:
+    the scorer is an expected one (only for ``guard=None``: no guard)."""
     if not isinstance(state, PlannerState):
         raise InputError("state must be a PlannerState")
     crit = parse_criterion(criterion)
     if crit.family == "posterior" and state.joint_cov is None:
         raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
-    guard = DEFAULT_GUARD if guard is None else guard
+    if guard is None:
+        guard = default_guard("expected" if expectation else crit.family)
     if not isinstance(guard, TrapGuard):
         raise InputError("guard must be a TrapGuard")
     if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= MAX_HORIZON:

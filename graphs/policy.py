@@ -57,7 +57,7 @@ import numpy as np
 from robustloc.errors import InputError
 from robustloc.graphs import planner as _planner
 from robustloc.graphs.criteria import NAMES, parse_criterion
-from robustloc.graphs.guard import DEFAULT_GUARD, NO_GUARD
+from robustloc.graphs.guard import NO_GUARD, UNGUARDED_FAMILIES, default_guard
 from robustloc.graphs.models import MotionNoise, azimuth, wrap_angle
 from robustloc.graphs.planner import EXPECTATION_HYPOTHESES, MAX_HORIZON, PlannerState, adaptive_leg, plan_heading
 
@@ -70,8 +70,6 @@ FAMILIES = ("identification", "uncertainty", "posterior", "lookahead", "expected
 AHEAD_FAMILIES = ("lookahead", "expected", "adaptive")
 #: families that score their leg expected over hypotheses of the source (planner.expected_scores)
 EXPECTED_FAMILIES = ("expected", "adaptive")
-#: families the trap guard never binds
-UNGUARDED_FAMILIES = ("identification", "paper", "expected", "adaptive")
 BASELINES = ("random", "straight", "circle")
 #: the adaptive family's heading before it can plan (no usable estimate, or no source in the
 #: graph yet): turned this far (rad) from perpendicular to the latest bearing toward the
@@ -386,11 +384,11 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     if not usable_estimate(know):
         return Decision(wrap_angle(know.own_azimuth - math.pi / 2), math.nan, FALLBACK, "fallback-perpendicular")
     crit, mode = rule.criterion, "plan"
-    guarded = rule.guard and rule.family not in UNGUARDED_FAMILIES
+    guard = default_guard(rule.family) if rule.guard else NO_GUARD
     joint = know.joint_cov if rule.needs_joint else None
     horizon = rule.horizon
     if rule.needs_joint and joint is None:
-        crit, guarded, horizon, mode = parse_criterion(FALLBACK), False, 1, "fallback-identification"
+        crit, guard, horizon, mode = parse_criterion(FALLBACK), NO_GUARD, 1, "fallback-identification"
     source = np.asarray(know.source, dtype=float)
     positions, azimuths = know.positions, know.azimuths
     pending = know.pending if know.from_estimator else np.asarray(know.pending, dtype=float).reshape(-1, 2)
@@ -409,7 +407,7 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     if rule.family == "adaptive" and joint is not None:
         horizon, block, _ = adaptive_leg(state, know.steps_left, horizon)
     res = plan_heading(state, crit, candidates=rule.candidates, refine=rule.refine,
-                       guard=DEFAULT_GUARD if guarded else NO_GUARD, horizon=horizon,
+                       guard=guard, horizon=horizon,
                        expectation=rule.family in EXPECTED_FAMILIES, block=block)
     if mode == "plan" and res.criterion.key != crit.key:
         mode = "warmup"

@@ -174,4 +174,4 @@ def plan_heading_reference(state: PlannerState, criterion="uncertainty-d", candi
     """Same as :func:`plan_heading` but scored by :func:`reference_scores` (slow, for tests)."""
     ahead = expected_scores_reference if expectation else lookahead_scores_reference
     return plan_with_scorer(state, criterion, candidates, refine, guard,
-                 scorer_for(reference_scores, horizon, ahead), horizon)
+                 scorer_for(reference_scores, horizon, ahead), horizon, expectation)

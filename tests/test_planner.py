@@ -561,3 +561,40 @@ def test_block_leg_is_close_to_the_bearing_by_bearing_leg():
         assert np.quantile(np.abs(blocks / full - 1), 0.9) < 0.05
         assert abs(blocks.min() / full.min() - 1) < 0.06
         assert abs(wrap_angle(h[np.argmin(blocks)] - h[np.argmin(full)])) < math.radians(3)
+
+
+def test_the_default_guard_is_the_policys_rule_for_the_family():
+    """plan_heading(guard=None) guards what the policy guards (guard.default_guard, read by
+    both): never an identification criterion (no standoff, no line-of-sight exclusion) nor an
+    expected leg; TrapGuard() for uncertainty and posterior criteria."""
+    from robustloc.graphs.guard import DEFAULT_GUARD, NO_GUARD, UNGUARDED_FAMILIES, default_guard
+    from robustloc.graphs.policy import Knowledge, next_heading, parse_rule
+
+    rng = np.random.default_rng(1)
+    src = np.array([0.0, 0.05])              # 5 steps ahead: the standoff and the exclusion would bind
+    u = np.column_stack([np.linspace(-0.3, 0.0, 31), np.zeros(31)])
+    m = azimuth(src, u).reshape(-1) + rng.normal(0, 0.05, 31)
+    motion = MotionNoise(0.01, math.radians(0.1))
+    st = PlannerState(u, m, src, u[-1], step=0.01, motion=motion, bearing_std=0.05)
+    plain = plan_heading(st, "identification-d", guard=TrapGuard.off())
+    guarded = plan_heading(st, "identification-d", guard=TrapGuard())
+    assert guarded.guard_info["allowed"] < 360 and abs(guarded.heading - plain.heading) > 0.05
+    default = plan_heading(st, "identification-d")
+    assert not default.guard_info["enabled"] and default.guard_info["allowed"] == 360
+    assert (default.heading, default.score) == (plain.heading, plain.score)
+    # the policy's identification-d, guard on, plans the same heading on the same knowledge
+    know = Knowledge(positions=u, azimuths=m, current=u[-1], heading=0.0, source=src, joint_cov=None,
+                     own_position=u[-1], own_azimuth=float(m[-1]), first_azimuth=float(m[0]), step_index=30,
+                     step=0.01, motion=motion, bearing_std=0.05)
+    assert next_heading(know, parse_rule("identification-d", guard=True)).heading == default.heading
+    # uncertainty and posterior criteria keep TrapGuard(); an expected leg none
+    unc = plan_heading(st, "uncertainty-d")
+    assert unc.guard_info["enabled"] and unc.heading == plan_heading(st, "uncertainty-d", guard=TrapGuard()).heading
+    joint = np.diag([1e-8, 1e-8, 1e-4, 1e-4])
+    sj = PlannerState(u, m, src, u[-1], step=0.01, motion=motion, bearing_std=0.05, joint_cov=joint)
+    assert plan_heading(sj, "posterior-d").guard_info["enabled"]
+    assert plan_heading(sj, "posterior-d", horizon=20).guard_info["enabled"]
+    assert not plan_heading(sj, "posterior-d", horizon=20, expectation=True).guard_info["enabled"]
+    assert [default_guard(f) for f in ("identification", "paper", "expected", "adaptive")] == [NO_GUARD] * 4
+    assert [default_guard(f) for f in ("uncertainty", "posterior", "lookahead")] == [DEFAULT_GUARD] * 3
+    assert set(UNGUARDED_FAMILIES) == {"identification", "paper", "expected", "adaptive"}
