@@ -139,26 +139,26 @@ def body_bearing_factor(pose_key: int, source_key: int, measured: float, sigma: 
     return gtsam.BearingFactor2D(pose_key, source_key, gtsam.Rot2(float(measured)), noise)
 
 
-def odometry_covariance(motion: MotionNoise, displacement: np.ndarray, heading_std: float) -> np.ndarray:
-    """3x3 covariance of :func:`odometry_error`: ``blkdiag(Q(a, r), heading_std^2)``."""
+def odometry_covariance(motion: MotionNoise, displacement: np.ndarray, heading_std: float,
+                        floor: float = 0.0) -> np.ndarray:
+    """3x3 covariance of :func:`odometry_error`: ``blkdiag(Q(a, r), heading_std^2)``, with
+    the along- and cross-track variances of Q and the heading's each at least ``floor``."""
     r = float(np.hypot(displacement[0], displacement[1]))
     a = math.atan2(displacement[1], displacement[0])
-    q11, q12, q22 = motion.step_covariance_terms(math.cos(a), math.sin(a), r)   # MotionNoise.step_covariance
-    return np.array([[q11, q12, 0.0], [q12, q22, 0.0], [0.0, 0.0, heading_std**2]])
+    q11, q12, q22 = motion.step_covariance_terms(math.cos(a), math.sin(a), r, floor)   # MotionNoise.step_covariance
+    return np.array([[q11, q12, 0.0], [q12, q22, 0.0], [0.0, 0.0, max(heading_std**2, floor)]])
 
 
 def floored_odometry_covariance(motion: MotionNoise, displacement: np.ndarray, heading_std: float) -> np.ndarray:
-    """:func:`odometry_covariance` with every std at least ODOMETRY_STD_FLOOR: the
-    covariance of :func:`odometry_factor` (whose (2, 2) block is the archive's walk step).
+    """:func:`odometry_covariance` with the step's along- and cross-track std and the
+    heading's std each at least ODOMETRY_STD_FLOOR: the covariance of :func:`odometry_factor`
+    (whose (2, 2) block is the archive's walk step).
 
     A perfect motion model or a sub-micron step still needs a covariance GTSAM can factor
-    next to bearings: at least 1 um and 1 urad standard deviation."""
-    cov = odometry_covariance(motion, displacement, heading_std)
-    floor = ODOMETRY_STD_FLOOR**2
-    for i in range(3):
-        if cov[i, i] < floor:
-            cov[i, i] = floor
-    return cov
+    next to bearings: at least 1 um and 1 urad standard deviation. Floored in the step's
+    frame, not on the world-axis diagonal: an oblique step with an exact heading (a
+    rank-one Q) would keep a singular covariance there (docs/estimator.md, the floors)."""
+    return odometry_covariance(motion, displacement, heading_std, ODOMETRY_STD_FLOOR**2)
 
 
 def odometry_factor(key_a: int, key_b: int, displacement, heading: float, motion: MotionNoise,

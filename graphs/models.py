@@ -128,12 +128,15 @@ class MotionNoise:
     def heading_std(self) -> float:
         return uniform_std(self.heading_bound)
 
-    def step_covariance_terms(self, cos_a, sin_a, step_length):
+    def step_covariance_terms(self, cos_a, sin_a, step_length, floor: float = 0.0):
         """Entries (q11, q12, q22) of :meth:`step_covariance` from cos/sin of the heading
         (arrays broadcast): ``var_r c^2 + var_t s^2``, ``(var_r - var_t) c s``,
-        ``var_r s^2 + var_t c^2`` with ``var_r = (r sigma_rel)^2``, ``var_t = (r sigma_a)^2``."""
+        ``var_r s^2 + var_t c^2`` with ``var_r = (r sigma_rel)^2``, ``var_t = (r sigma_a)^2``,
+        each at least ``floor`` (m^2; factors.floored_odometry_covariance)."""
         var_r = (step_length * self.step_rel_std) ** 2
         var_t = (step_length * self.heading_std) ** 2   # transverse: r^2 sigma_a^2
+        if floor:
+            var_r, var_t = np.maximum(var_r, floor), np.maximum(var_t, floor)
         cc, ss, cs = cos_a * cos_a, sin_a * sin_a, cos_a * sin_a
         return var_r * cc + var_t * ss, (var_r - var_t) * cs, var_r * ss + var_t * cc
 

@@ -20,7 +20,7 @@ import numpy as np
 from robustloc.errors import InputError, ObservabilityError
 from robustloc.graphs.archive import Rows
 from robustloc.graphs.criteria import angular_spread, pseudo_linear_estimate, uncertainty_covariance
-from robustloc.graphs.factors import ROBUST_LOSSES
+from robustloc.graphs.factors import ODOMETRY_STD_FLOOR, ROBUST_LOSSES
 from robustloc.graphs.models import MotionNoise, check_angle, check_point, wrap_angle
 
 
@@ -106,7 +106,7 @@ class EstimatorConfig:
 
     @functools.cached_property      # once (read by every odometry step); the config stays immutable
     def odometry_heading_std(self) -> float:
-        return self.heading_std if self.heading_std is not None else max(self.motion.heading_std, 1e-6)
+        return self.heading_std if self.heading_std is not None else max(self.motion.heading_std, ODOMETRY_STD_FLOOR)
 
 
 #: least bearing std the estimators model (rad; 0.2 arcsec, below any goniometer): a
@@ -114,6 +114,30 @@ class EstimatorConfig:
 #: sigma^2) within what iSAM2's Cholesky factors beside the odometry's std floor
 #: (factors.ODOMETRY_STD_FLOOR)
 BEARING_STD_FLOOR = 1e-6
+def model_floors(bearing_std: float, motion: MotionNoise, step: float,
+                 start_position_std: float = EstimatorConfig.start_position_std) -> tuple[str, ...]:
+    """The floors the estimators apply to a mission model with this noise (bearing std, rad;
+    one step of ``step`` m under ``motion``), one sentence each; () when none binds (the
+    model is then the mission's own, Gaussian-equivalent). The floors (docs/estimator.md):
+    BEARING_STD_FLOOR on a bearing's std; ODOMETRY_STD_FLOOR on a step's along- and
+    cross-track std (m; factors.floored_odometry_covariance) and on the heading's std (rad);
+    and, whenever another binds, the start
+    prior ``start_position_std`` (m) on a start the truth knows exactly, which is then no
+    longer negligible beside the rest."""
+    out = []
+    if bearing_std < BEARING_STD_FLOOR:
+        out.append(f"bearing std {bearing_std:.3g} rad modelled as {BEARING_STD_FLOOR:g} rad (BEARING_STD_FLOOR)")
+    for what, v, unit in (("step-length std", step * motion.step_rel_std, "m"),
+                          ("cross-track step std", step * motion.heading_std, "m"),
+                          ("heading std", motion.heading_std, "rad")):
+        if v < ODOMETRY_STD_FLOOR:
+            out.append(f"{what} {v:.3g} {unit} modelled as {ODOMETRY_STD_FLOOR:g} {unit} per step (ODOMETRY_STD_FLOOR)")
+    if out:
+        out.append(f"start position known to {start_position_std:g} m (EstimatorConfig.start_position_std; "
+                   f"the truth's start is exact)")
+    return tuple(out)
+
+
 #: widest bearing std the estimators model (rad, 45 deg): wider, a Gaussian on the circle is
 #: nearly uniform yet still "prefers" some directions, and noise alone can place an
 #: "observable" source among the robot's own positions (paper-2016 with bearings uniform

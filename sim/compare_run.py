@@ -46,6 +46,7 @@ from robustloc.graphs.batch import marginal_at
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
 from robustloc.graphs.models import azimuth_gradient, wrap_angle
 from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
+from robustloc.graphs.records import model_floors
 from robustloc.sim.oracle import info_bound, is_oracle, oracle_heading, oracle_horizon
 from robustloc.sim.scenarios import Scenario
 from robustloc.sim.sensors import Goniometer, fleet_seed, noise_streams
@@ -97,9 +98,13 @@ class RunResult:
                                # drives on blind (no estimate) so every run has ``steps`` rows
     planner_errors: int = 0    # plans that raised; the fallback heading was used instead
     paths: tuple = ()          # one row per (step, vehicle), in PATH_COLUMNS order
-    #: m, sqrt(tr) of the source marginal of the run's whole graph at the true source and
-    #: poses after the last step (:func:`graph_bound`): the CRLB with uncertain positions
+    #: m, the CRLB with uncertain positions after the last step: the source marginal of the
+    #: run's whole graph at the true source and poses (:func:`graph_bound`), or, when the
+    #: scenario's noise is below the estimator's floors (graphs.records.model_floors), the
+    #: same bound under the scenario's own noise (:func:`true_noise_bound`)
     graph_bound: float = math.nan
+    #: m, :func:`graph_bound` (the estimator's model, floors applied) whatever the floors
+    model_bound: float = math.nan
 
 
 def run_seed(seed: int, run: int) -> np.random.SeedSequence:
@@ -187,6 +192,47 @@ def graph_bound(est, source, poses: dict) -> float:
     except RobustlocError:
         return math.nan
     tr = float(np.trace(cov))
+    return math.sqrt(tr) if math.isfinite(tr) and tr > 0 else math.nan
+
+
+def true_noise_bound(scn: Scenario, est, source, poses: dict) -> float:
+    """sqrt(tr) (m) of the Cramer-Rao bound with uncertain positions under the scenario's
+    own noise, none of the estimator's floors applied (records.model_floors): what
+    :func:`graph_bound` is when the model is the truth's, for a truth quieter than the
+    floors. Gaussian-equivalent, linearised at the true ``source`` and ``poses`` (vehicle ->
+    (N, 3)), with the sim's truth: an exact start; step i (as recorded, length r) has a
+    relative length error (std sigma_rel, along-track r times it) and a heading error e_i
+    (std sigma_a) that turns the step (cross-track r e_i) and is the heading of pose i + 1; each bearing of std ``scn.bearing_std``. With
+    bearing k = g_k . s - g_k . u_k (- theta_k, body frame) + n_k and the step errors as
+    nuisance, ``J = G^T C^-1 G``, ``C = sigma_m^2 I + L diag(var) L^T`` (L: the bearings'
+    derivatives in the step errors); finite when the odometry is exact (then the
+    known-position CRLB); nan when the source is unconstrained."""
+    rows = np.asarray(est.bearings.array, dtype=float)
+    src = np.asarray(source, dtype=float)
+    motion = scn.motion_noise
+    offsets, along, cross, col = {}, {}, {}, 0
+    for v, tr in est.tracks.items():                   # two error columns per step of each vehicle
+        d = np.array([np.asarray(dv, dtype=float) for dv, _h in tr.steps]).reshape(-1, 2)   # as recorded
+        offsets[v], along[v], cross[v] = col, d, np.column_stack([-d[:, 1], d[:, 0]])   # r a_hat, r t_hat
+        col += 2 * len(d)
+    g = np.empty((len(rows), 2))
+    lmat = np.zeros((len(rows), col))
+    for j, (v, k, _m, body, _s) in enumerate(rows.tolist()):
+        v, k = int(v), int(k)
+        g[j] = azimuth_gradient(src, np.asarray(poses[v], dtype=float)[k, :2])
+        o = offsets[v]
+        # the steps before pose k move u_k: d m / d (relative length error), d m / d e_i
+        lmat[j, o:o + 2 * k:2] = -(along[v][:k] @ g[j])
+        lmat[j, o + 1:o + 2 * k:2] = -(cross[v][:k] @ g[j])
+        if body and k > 0:
+            lmat[j, o + 2 * (k - 1) + 1] -= 1.0                # the heading of pose k is step k-1's
+    var = np.tile([motion.step_rel_std ** 2, motion.heading_std ** 2], col // 2)
+    c = scn.bearing_std ** 2 * np.eye(len(rows)) + (lmat * var) @ lmat.T
+    try:
+        info = g.T @ np.linalg.solve(c, g)
+        tr = float(np.trace(np.linalg.inv(info)))
+    except np.linalg.LinAlgError:
+        return math.nan
     return math.sqrt(tr) if math.isfinite(tr) and tr > 0 else math.nan
 
 
@@ -294,6 +340,10 @@ def simulate_run(spec: RunSpec) -> RunResult:
                      ex, ey, err, int(bool(snap is not None and snap.observable)), *vehicle_cols[0],
                      crlb.sqrt_trace(), nees, info_bound(crlb.info)))
         paths.extend((spec.strategy, spec.run, k, i + 1, *vehicle_cols[i]) for i in range(n))
-    bound = math.nan if crash else graph_bound(est, src, true_poses)
+    model = bound = math.nan
+    if not crash:
+        model = bound = graph_bound(est, src, true_poses)
+        if model_floors(scn.bearing_std, motion, step):
+            bound = true_noise_bound(scn, est, src, true_poses)
     return RunResult(spec, tuple(rows), time.perf_counter() - t0, failures, time.process_time() - c0, crash,
-                     planner_errors, tuple(paths), bound)
+                     planner_errors, tuple(paths), bound, model)

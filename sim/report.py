@@ -10,7 +10,10 @@ headings in rad):
   source (a fleet's: each run's mean over its vehicles; its initial range is their mean), ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step with the
   known-position CRLB (runs.csv's ``crlb``), ``graph_bound_ratio`` the same with the CRLB of
   uncertain positions (:func:`robustloc.sim.compare_run.graph_bound`, the run's graph at the
-  truth: the matching bound where odometry matters), NEES of the estimator
+  truth: the matching bound where odometry matters; under the scenario's own noise,
+  :func:`robustloc.sim.compare_run.true_noise_bound`, when that is below the estimator's
+  floors: ``model_floors`` lists them, and ``model_bound`` / ``model_bound_ratio`` are then
+  the floored model's graph at truth), NEES of the estimator
   against its own covariance and its chi-square test over runs (``nees_test``:
   :func:`robustloc.sim.stats.nees_test`), runtime per run, steps to reach 5 % and 2 % of the initial
   range; ``paired``: per checkpoint, the statistics of the per-run error against the
@@ -35,6 +38,7 @@ import platform
 import numpy as np
 
 from robustloc.graphs.planner import kernel_loaded
+from robustloc.graphs.records import model_floors
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
 from robustloc.sim.stats import (bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
                                  paired_comparison, steps_to_accuracy, verdict, worst_case_percentile)
@@ -115,8 +119,11 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     crashes = {s: [] for s in config.strategies}
     planner_errors = {s: 0 for s in config.strategies}
     graph_bounds = {s: np.full(config.runs, np.nan) for s in config.strategies}
+    model_bounds = {s: np.full(config.runs, np.nan) for s in config.strategies}
+    floors = model_floors(scn.bearing_std, scn.motion_noise, scn.step)
     for res in results:
         graph_bounds[res.spec.strategy][res.spec.run] = res.graph_bound
+        model_bounds[res.spec.strategy][res.spec.run] = res.model_bound
         seconds[res.spec.strategy].append(res.seconds)
         cpu[res.spec.strategy].append(res.cpu_seconds)
         failures[res.spec.strategy] += res.failures
@@ -156,11 +163,13 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         entry["rmse"] = _num(rmse)
         entry["crlb"] = _num(math.sqrt(float(np.mean(crlb[ok] ** 2)))) if ok.any() else None
         entry["crlb_ratio"] = _num(rmse / math.sqrt(float(np.mean(crlb[ok] ** 2)))) if ok.any() else None
-        gb = graph_bounds[s]
-        ok = fin & np.isfinite(gb)
-        rmse_gb = math.sqrt(float(np.mean(last[ok] ** 2))) if ok.any() else math.nan
-        entry["graph_bound"] = _num(math.sqrt(float(np.mean(gb[ok] ** 2)))) if ok.any() else None
-        entry["graph_bound_ratio"] = _num(rmse_gb / math.sqrt(float(np.mean(gb[ok] ** 2)))) if ok.any() else None
+        for key, bounds in (("graph_bound", graph_bounds), ("model_bound", model_bounds)) if floors else \
+                (("graph_bound", graph_bounds),):
+            gb = bounds[s]
+            ok = fin & np.isfinite(gb)
+            rmse_gb = math.sqrt(float(np.mean(last[ok] ** 2))) if ok.any() else math.nan
+            entry[key] = _num(math.sqrt(float(np.mean(gb[ok] ** 2)))) if ok.any() else None
+            entry[key + "_ratio"] = _num(rmse_gb / math.sqrt(float(np.mean(gb[ok] ** 2)))) if ok.any() else None
         nees = d["nees"][:, -1]
         nf = nees[np.isfinite(nees)]
         entry["nees"] = _num(np.mean(nf)) if nf.size else None
@@ -198,6 +207,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         "cpu_seconds": round(sum(r.cpu_seconds for r in results), 3),
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
         "plan_kernel": kernel_loaded(),
+        "model_floors": list(floors),
         "load_average_1min_at_end": round(os.getloadavg()[0], 2),
         "strategies": per,
     }
@@ -491,7 +501,7 @@ def markdown(summary: dict, command: str) -> str:
              (f"{_fleet_text(summary.get('vehicles', 1))}{runs_text(summary['runs'])} x {summary['steps']} steps per "
               f"strategy, seed {summary['seed']}, "
               f"trap guard {'on' if summary['guard'] else 'off'} for the uncertainty/posterior/lookahead families "
-              f"(identification-* and paper-uncertainty-d are never guarded), "
+              f"(identification-*, paper-uncertainty-d, expected-* and adaptive-* are never guarded), "
               f"{summary['candidates']} candidate headings (+ local refinement). Run i draws the same motion and "
               f"bearing noise for every strategy."), "",
              (f"Measured wall time {summary['wall_seconds']:.1f} s with {summary['jobs']} job(s) on "
@@ -509,6 +519,16 @@ def markdown(summary: dict, command: str) -> str:
                      f"{e['divergent_runs']} | {_f(e['final_distance_ratio'], 3)} | {_f(e['crlb_ratio'], 2)} | "
                      f"{_f(e.get('graph_bound_ratio'), 2)} | "
                      f"{_f(e['nees'], 2)} | {_nees_cell(e.get('nees_test'))} | {_f(e['runtime_per_run_s'], 3)} |")
+    floors = summary.get("model_floors") or []
+    if floors:
+        lines += ["", "**The scenario's noise is below the estimator's floors** (docs/estimator.md), so the "
+                  "estimator models a noisier mission than the truth: " + "; ".join(floors) + ". Its covariance, "
+                  "and so NEES and the NEES test, then describe the floored model, not the truth (expect "
+                  "it underconfident). *Graph at truth* is computed with the scenario's own noise (the bound with "
+                  "uncertain positions of the truth; with exact odometry, the known-position one); against the "
+                  "floored model's graph at truth (summary.json's model_bound_ratio) RMSE/√tr is "
+                  + ", ".join(f"{s} {e['model_bound_ratio']:.3g}" if e.get("model_bound_ratio") is not None
+                              else f"{s} –" for s, e in per.items()) + "."]
     crashed = [(s, e) for s, e in per.items() if e["estimator_exceptions"]]
     if crashed:
         lines += ["", "**Estimator exceptions** (the run drove on blind after the exception and counts as divergent):", ""]

@@ -20,6 +20,7 @@ from robustloc.sim.compare import compare
 from robustloc.sim.report import MIN_SHAPE_PATH, claims, paired_block
 from robustloc.scenario_files import NUMERIC_KEYS, TRUTH_KEYS, load_mission
 from robustloc.sim.scenarios import load_scenario
+from robustloc.sim.stats import chi2_even_quantile
 
 
 def _summary(runs=60, path_length=1.2, circle_ci=(0.9, 1.0), spiral_ci=(0.4, 0.6), strategies=2, ratio=0.5, seed=0):
@@ -357,3 +358,71 @@ def test_a_comparison_at_the_edges_of_the_ranges_runs_without_numpy_warnings(tmp
         warnings.simplefilter("error")
         res = compare(str(path), runs=1, steps=3, strategies="identification-d", out=tmp_path / "o", figures=False)
     assert math.isfinite(res.summary["strategies"]["identification-d"]["final_distance"])
+
+
+# --- the estimator's floors -----------------------------------------------------------------
+
+def test_the_floors_a_scenario_is_below_are_named():
+    from robustloc.graphs.records import model_floors
+    paper = load_scenario("paper-2016")
+    assert model_floors(paper.bearing_std, paper.motion_noise, paper.step) == ()
+    exact = paper.with_(name="exact", bearing_bound_deg=1e-6, step_rel_bound=0.0, heading_bound_deg=0.0)
+    floors = model_floors(exact.bearing_std, exact.motion_noise, exact.step)
+    assert [f.split(" (")[-1] for f in floors] == ["BEARING_STD_FLOOR)"] + ["ODOMETRY_STD_FLOOR)"] * 3 + \
+        ["EstimatorConfig.start_position_std; the truth's start is exact)"]
+    odo = paper.with_(name="odo", bearing_bound_deg=1e-3, step_rel_bound=0.0, heading_bound_deg=0.0)
+    assert not any("bearing" in f for f in model_floors(odo.bearing_std, odo.motion_noise, odo.step))
+    assert len(model_floors(odo.bearing_std, odo.motion_noise, odo.step)) == 4
+
+
+def test_the_true_noise_bound_is_the_graphs_where_the_model_is_the_truths(monkeypatch):
+    """The closed form (sim.compare_run.true_noise_bound) is the GTSAM marginal at the truth
+    when no floor binds and the sensor is world-frame (the graph's model is then the
+    truth's, Gaussian-equivalent): to 1e-5 with noisy odometry; with exact odometry it is the
+    known-position CRLB, below the floored model's graph at truth."""
+    from robustloc.sim import compare_run as cr
+
+    seen = {}
+    real = cr.graph_bound
+
+    def capture(est, src, poses):
+        seen.update(est=est, src=src, poses=poses)
+        return real(est, src, poses)
+
+    monkeypatch.setattr(cr, "graph_bound", capture)
+    paper = load_scenario("paper-2016")
+    for scn in (paper.with_(name="odo", step_rel_bound=0.2, heading_bound_deg=5.0), paper):
+        r = cr.simulate_run(cr.RunSpec(scn, "identification-d", "graph", 1, 0, 40))
+        assert r.graph_bound == r.model_bound
+        assert cr.true_noise_bound(scn, seen["est"], seen["src"], seen["poses"]) == pytest.approx(r.graph_bound, rel=1e-5)
+    exact = paper.with_(name="exact-odo", step_rel_bound=0.0, heading_bound_deg=0.0)
+    r = cr.simulate_run(cr.RunSpec(exact, "identification-d", "graph", 1, 0, 40))
+    assert r.graph_bound == pytest.approx(r.rows[-1][cr.COLUMNS.index("crlb")], rel=1e-9)
+    assert r.model_bound > r.graph_bound          # the floored model is the noisier one
+
+
+def test_below_the_floors_the_summary_says_so_and_the_bound_is_not_beaten(tmp_path):
+    """Bearings of 1e-6 deg (std 1e-8 rad, below BEARING_STD_FLOOR) and exact odometry: the
+    summary names the floors, and its graph-at-truth bound is the truth's, so the error is
+    not below it: over 8 runs of Gaussian bearings, sum (error / bound)^2 is at least the
+    0.05 % quantile of chi^2(8) (module test above: the most dispersed 2-D case), while the
+    floored model's graph at truth is beaten by orders of magnitude (what the column showed)."""
+    scn = load_scenario("paper-2016").with_(name="exact", bearing_bound_deg=1e-6, bearing_noise="gaussian",
+                                            step_rel_bound=0.0, heading_bound_deg=0.0)
+    res = compare(scn, runs=8, steps=30, strategies="identification-d", out=tmp_path, figures=False)
+    s = res.summary
+    assert any("BEARING_STD_FLOOR" in f for f in s["model_floors"])
+    assert any("ODOMETRY_STD_FLOOR" in f for f in s["model_floors"])
+    e = s["strategies"]["identification-d"]
+    n = 8
+    lo = chi2_even_quantile(0.0005, 8)
+    assert n * e["graph_bound_ratio"] ** 2 >= lo
+    assert n * e["model_bound_ratio"] ** 2 < lo and e["model_bound_ratio"] < 0.05
+    md = (tmp_path / "summary.md").read_text()
+    assert "below the estimator's floors" in md and "BEARING_STD_FLOOR" in md and "model_bound_ratio" in md
+    on = json.loads((tmp_path / "summary.json").read_text())
+    assert on["model_floors"] == s["model_floors"]
+    paper = compare(load_scenario("paper-2016"), runs=2, steps=6, strategies="identification-d",
+                    out=tmp_path / "paper", figures=False).summary
+    assert paper["model_floors"] == [] and "model_bound_ratio" not in paper["strategies"]["identification-d"]
+    assert "below the estimator's floors" not in (tmp_path / "paper" / "summary.md").read_text()

@@ -132,3 +132,18 @@ def test_robust_loss_and_weight_inside_path_equal_the_general_one(loss):
                  "cauchy": 1.0 / (1.0 + (a / 3.0) ** 2)}[loss]
         assert np.array_equal(robust_loss(z, loss, 3.0), ref_loss)
         assert np.array_equal(robust_weight(z, loss, 3.0), ref_w)
+
+
+def test_the_odometry_floor_acts_along_and_across_the_step():
+    # a length error but an exact heading: Q has rank one; on an oblique step the world-axis
+    # diagonal is above the floor, yet the cross-track std must be floored too, or the
+    # factor's covariance stays singular (every run of such a scenario was indeterminate)
+    mn = MotionNoise(0.01, 0.0)
+    d = np.array([0.01, 0.01]) / math.sqrt(2.0)
+    cov = floored_odometry_covariance(mn, d, 0.0)
+    t = np.array([-d[1], d[0]]) / 0.01
+    a = d / 0.01
+    assert t @ cov[:2, :2] @ t == pytest.approx(ODOMETRY_STD_FLOOR**2, rel=1e-6)
+    assert a @ cov[:2, :2] @ a == pytest.approx((0.01 * mn.step_rel_std) ** 2, rel=1e-9)
+    assert np.linalg.eigvalsh(cov).min() == pytest.approx(ODOMETRY_STD_FLOOR**2, rel=1e-6)
+    assert cov[2, 2] == ODOMETRY_STD_FLOOR**2
