@@ -524,7 +524,9 @@ def markdown(summary: dict, command: str) -> str:
         lines += ["", "**The scenario's noise is below the estimator's floors** (docs/estimator.md), so the "
                   "estimator models a noisier mission than the truth: " + "; ".join(floors) + ". Its covariance, "
                   "and so NEES and the NEES test, then describe the floored model, not the truth (expect "
-                  "it underconfident). *Graph at truth* is computed with the scenario's own noise (the bound with "
+                  "it underconfident" + ("; the implicit estimator's own covariance floors only the bearing std, the "
+                                         "odometry floors are the factor graph's"
+                                         if summary.get("estimator") == "implicit" else "") + "). *Graph at truth* is computed with the scenario's own noise (the bound with "
                   "uncertain positions of the truth; with exact odometry, the known-position one); against the "
                   "floored model's graph at truth (summary.json's model_bound_ratio) RMSE/√tr is "
                   + ", ".join(f"{s} {e['model_bound_ratio']:.3g}" if e.get("model_bound_ratio") is not None
