@@ -195,12 +195,18 @@ def paired_comparison(errors, baseline, rng: np.random.Generator, n_boot: int = 
     with np.errstate(divide="ignore"):
         log_ratio = np.log(ratio)
     test = wilcoxon_signed_rank(log_ratio)
+    # a median between runs without an estimate on either side (-inf and +inf in the middle
+    # of the differences) is undefined: nan, without numpy's warning for inf - inf
+    with np.errstate(invalid="ignore"):
+        med_ratio, med_diff = float(np.median(ratio)), float(np.median(diff))
+        ratio_ci = bootstrap_ci(ratio, np.median, rng, n_boot)
+        diff_ci = bootstrap_ci(diff, np.median, rng, n_boot)
     return {
         "n": int(e.size),
-        "median_ratio": float(np.median(ratio)),
-        "median_ratio_ci": bootstrap_ci(ratio, np.median, rng, n_boot),
-        "median_difference": float(np.median(diff)),
-        "median_difference_ci": bootstrap_ci(diff, np.median, rng, n_boot),
+        "median_ratio": med_ratio,
+        "median_ratio_ci": ratio_ci,
+        "median_difference": med_diff,
+        "median_difference_ci": diff_ci,
         "win_rate": float(np.mean(win)),
         "win_rate_ci": bootstrap_ci(win, np.mean, rng, n_boot),
         "wilcoxon_p": test["p"],

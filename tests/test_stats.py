@@ -175,3 +175,15 @@ def test_worst_case_percentile_ranks_a_missing_estimate_worst_without_warnings()
         assert worst_case_percentile([1.0, 2.0, np.nan], [50, 75]).tolist() == [2.0, math.inf]
         cols = worst_case_percentile(np.array([[1.0, np.inf], [2.0, np.inf], [np.inf, np.inf]]), [25, 75])
         assert cols.tolist() == [[1.5, math.inf], [math.inf, math.inf]]
+
+
+def test_a_median_between_runs_without_an_estimate_on_either_side_is_nan_without_a_warning():
+    import warnings
+
+    from robustloc.sim.stats import paired_comparison
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = paired_comparison([math.inf, 0.1], [0.2, math.inf], np.random.default_rng(0), n_boot=200)
+    assert math.isnan(out["median_difference"]) and out["n"] == 2
+    assert out["win_rate"] == 0.5
