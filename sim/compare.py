@@ -270,11 +270,14 @@ def previous_outputs(out: str | Path) -> list[Path]:
     return found + [out / n for n in OUTPUT_FILES if (out / n).is_file() or (out / n).is_symlink()]
 
 
-def clear_previous_outputs(out: str | Path) -> list[Path]:
-    """Remove :func:`previous_outputs` of ``out`` (a folder only once it is empty: a user's
-    file in it stays, and so does the folder); the paths removed."""
+def clear_previous_outputs(out: str | Path, paths: list[Path] | None = None) -> list[Path]:
+    """Remove :func:`previous_outputs` of ``out``, or ``paths`` (such a list taken before a
+    run that rewrites some of them itself: :func:`stale_outputs`), a folder only once it is
+    empty (a user's file in it stays, and so does the folder); the paths removed."""
     removed = []
-    for p in previous_outputs(out):
+    for p in previous_outputs(out) if paths is None else paths:
+        if not (p.exists() or p.is_symlink()):
+            continue
         try:
             if p.is_dir() and not p.is_symlink():
                 if not any(p.iterdir()):
@@ -290,12 +293,22 @@ def clear_previous_outputs(out: str | Path) -> list[Path]:
     return removed
 
 
-def make_output_dir(out: str | Path) -> Path:
+def stale_outputs(out: str | Path, keep: tuple[str, ...] = ()) -> list[Path]:
+    """:func:`previous_outputs` of ``out`` but the folders named ``keep`` and what is in
+    them (a comparison of several runs rewrites those itself): taken before the runs,
+    removed after them (:func:`clear_previous_outputs`), so an interrupted run leaves the
+    earlier one whole."""
+    kept = [Path(out) / k for k in keep]
+    return [p for p in previous_outputs(out) if not any(p == k or k in p.parents for k in kept)]
+
+
+def make_output_dir(out: str | Path, clear: bool = True) -> Path:
     """``out`` checked (:func:`check_output_dir`), emptied of an earlier comparison's outputs
-    (:func:`clear_previous_outputs`) and created."""
+    (:func:`clear_previous_outputs`; not with ``clear`` False) and created."""
     out = Path(out)
     check_output_dir(out)
-    clear_previous_outputs(out)
+    if clear:
+        clear_previous_outputs(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -406,8 +419,10 @@ def compare_seeds(scenario: str | Scenario = "paper-2016", *, seeds: tuple[int, 
     for s in seeds:                       # every seed's arguments and folder checked before any run
         compare_config(scenario, seed=s, **{k: v for k, v in kwargs.items() if k in _CONFIG_ARGS})
         check_output_dir(out / f"seed-{s}")
-    make_output_dir(out)
+    stale = stale_outputs(out, tuple(f"seed-{s}" for s in seeds))
+    make_output_dir(out, clear=False)      # the earlier outputs stay until these runs are done
     results = [compare(scenario, seed=s, out=out / f"seed-{s}", **kwargs) for s in seeds]
+    clear_previous_outputs(out, stale)
     summaries = [r.summary for r in results]
     cmd = command or f"robustloc compare --seeds {','.join(map(str, seeds))} --out {out}"
     (out / "seeds.md").write_text(seeds_markdown(summaries, cmd), encoding="utf-8")
@@ -542,4 +557,5 @@ def _run(args) -> int:
 
 __all__ = ["GRID_FLAGS", "OUTPUT_FILES", "CompareConfig", "CompareResult", "check_output_dir", "clear_previous_outputs",
            "compare", "compare_config", "compare_seeds", "csv_text", "grid_overrides", "make_output_dir",
+           "stale_outputs",
            "previous_outputs", "project_log_level", "register", "run", "run_all", "run_specs"]

@@ -37,8 +37,21 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from robustloc.errors import ConfigError
-from robustloc.sim.compare import (DEFAULT_CANDIDATES, ESTIMATORS, GRID_FILES, GRID_FLAGS, CompareResult,
-                                   check_output_dir, compare, compare_config, make_output_dir, named_strategies)
+from robustloc.sim.compare import (
+    DEFAULT_CANDIDATES,
+    ESTIMATORS,
+    GRID_FILES,
+    GRID_FLAGS,
+    OUTPUT_FILES,
+    CompareResult,
+    check_output_dir,
+    clear_previous_outputs,
+    compare,
+    compare_config,
+    make_output_dir,
+    named_strategies,
+    stale_outputs,
+)
 from robustloc.sim.report import ALPHA, AWARE_FAMILIES, REFERENCE, runs_text, too_few_runs
 from robustloc.sim.scenarios import Scenario, check_folder_name, load_scenario
 from robustloc.sim.strategies import family, parse_strategies
@@ -118,6 +131,9 @@ def load_grid(path: str | Path, overrides: dict | None = None) -> Grid:
         except ConfigError as exc:
             raise ConfigError(f"grid file {path}: {exc}") from None
         check_folder_name(scenarios[-1].name, f"grid file {path}: scenario {n}")
+        if scenarios[-1].name.casefold() in {f.casefold() for f in OUTPUT_FILES}:
+            raise ConfigError(f"grid file {path}: scenario {n}: its name {scenarios[-1].name!r} is one of the "
+                              f"comparison's own output files ({', '.join(OUTPUT_FILES)}): give it another name")
     folders: dict[str, int] = {}
     for i, scn in enumerate(scenarios):
         first = folders.setdefault(scn.name.casefold(), i)
@@ -279,11 +295,13 @@ def compare_grid(path: str | Path, *, out: str | Path = "out/grid", jobs: int = 
         except ConfigError as exc:
             raise ConfigError(f"grid file {path}: scenario {scn.name}: {exc}") from None
         check_output_dir(out / scn.name)
-    make_output_dir(out)
+    stale = stale_outputs(out, tuple(scn.name for scn in grid.scenarios))
+    make_output_dir(out, clear=False)      # the earlier outputs stay until these runs are done
     results = []
     for scn in grid.scenarios:
         results.append(compare(scn, out=out / scn.name, progress=progress, figures=figures,
                                command=f"{cmd}  [scenario {scn.name}]", **settings))
+    clear_previous_outputs(out, stale)
     table = {r.summary["scenario"]: {s: _cell(r.summary, s, grid.baseline) for s in grid.strategies} for r in results}
     result = {"strategies": list(grid.strategies), "baseline": grid.baseline, "runs": grid.runs, "seed": grid.seed,
               "estimator": grid.estimator, "guard": grid.guard, "candidates": grid.candidates,

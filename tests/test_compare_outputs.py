@@ -137,3 +137,30 @@ def test_an_estimator_grid_case_is_a_scenario_and_the_help_says_so(tmp_path, cap
                 "--out", str(tmp_path / "out")) == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["scenario"] == "gaussian"
+
+
+@pytest.mark.parametrize("kind", ["seeds", "grid"])
+def test_an_interrupted_seeds_or_grid_run_leaves_the_earlier_one_whole(tmp_path, monkeypatch, kind):
+    """The earlier outputs are removed only once the new runs are done: a Ctrl-C (or a crash)
+    in the middle leaves the earlier comparison as it was."""
+    from robustloc.sim import compare as compare_module
+
+    out = tmp_path / "out"
+    assert _cli("--strategies", "identification-d", "--seeds", "0,1", "--no-figures", "--out", str(out)) == 0
+    before = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(compare_module, "run_all", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        if kind == "seeds":
+            compare_module.compare_seeds("paper-2016", seeds=(2, 3), runs=2, steps=6, strategies="identification-d",
+                                         figures=False, out=out)
+        else:
+            from robustloc.sim.grid import compare_grid
+
+            (tmp_path / "g.toml").write_text('strategies = ["identification-d"]\nscenarios = ["paper-2016"]\n'
+                                             'runs = 2\nsteps = 6\n')
+            compare_grid(tmp_path / "g.toml", out=out, figures=False)
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == before

@@ -225,3 +225,16 @@ def test_a_grid_without_a_baseline_pairs_nothing_and_says_so(tmp_path):
     assert "None" not in md and "No baseline among the strategies" in md and "baseline," not in md
     assert not (out / "grid.png").exists()
     assert not (out / "paper-2016" / "paired.png").exists() and (out / "paper-2016" / "error.png").is_file()
+
+
+@pytest.mark.parametrize("name", ["grid.md", "Summary.JSON", "runs.csv", "seeds.md"])
+def test_a_scenario_named_like_an_output_file_is_refused_before_any_run(tmp_path, capsys, name):
+    (tmp_path / "s.toml").write_text(f'name = "{name}"\nsource = [1.0, 2.0]\n')
+    (tmp_path / "g.toml").write_text('scenarios = ["s.toml"]\nstrategies = ["identification-d", "straight"]\n'
+                                     'runs = 2\nsteps = 5\n')
+    out = tmp_path / "out"
+    assert cli_main(["compare", "--grid", str(tmp_path / "g.toml"), "--out", str(out), "--no-figures",
+                     "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "one of the comparison's own output files" in err, err
+    assert not out.exists()

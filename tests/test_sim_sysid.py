@@ -6,10 +6,10 @@ Real SITL, pymavlink over a real UDP socket; the service over real Zenoh."""
 
 from __future__ import annotations
 
+from conftest import free_port, open_zenoh_pair, wait_until
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from conftest import free_port, open_zenoh_pair, wait_until
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.sim.ardupilot import GUIDED
