@@ -100,9 +100,11 @@ def main(argv=None) -> int:
             raise SystemExit(f"{d}: no comparison's summary.json ({exc})") from None
         unguarded = not summary["guard"]
         first = first or summary
-        if (summary["scenario"], summary["seed"]) != (first["scenario"], first["seed"]):
-            raise SystemExit(f"{d}: scenario {summary['scenario']!r} seed {summary['seed']}, not the first "
-                             f"directory's {first['scenario']!r} seed {first['seed']}: its runs do not pair")
+        pairing = ("scenario", "seed", "steps", "step")
+        if tuple(summary.get(k) for k in pairing) != tuple(first.get(k) for k in pairing):
+            def said(sm):
+                return ", ".join(f"{k} {sm.get(k)!r}" for k in pairing)
+            raise SystemExit(f"{d}: {said(summary)}, not the first directory's {said(first)}: its runs do not pair")
         if step is None:
             step = summary.get("step")
         if step is None:                  # a summary.json written before it recorded the step

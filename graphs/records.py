@@ -114,6 +114,8 @@ class EstimatorConfig:
 #: sigma^2) within what iSAM2's Cholesky factors beside the odometry's std floor
 #: (factors.ODOMETRY_STD_FLOOR)
 BEARING_STD_FLOOR = 1e-6
+
+
 def model_floors(bearing_std: float, motion: MotionNoise, step: float,
                  start_position_std: float = EstimatorConfig.start_position_std) -> tuple[str, ...]:
     """The floors the estimators apply to a mission model with this noise (bearing std, rad;

@@ -120,10 +120,13 @@ def run(args: argparse.Namespace) -> int:
         elif cmd == "estimate":
             try:
                 _print(json.loads(query(session, keys.estimate(prefix), None, args.timeout, where)))
-            except TransportError:
+            except TransportError as none:
                 # no estimate: is it the service that is missing, or only its first estimate?
-                health = json.loads(query(session, keys.service_queryable(prefix, "health"), None,
-                                          min(args.timeout, 2.0), where))
+                try:
+                    health = json.loads(query(session, keys.service_queryable(prefix, "health"), None,
+                                              args.timeout, where))
+                except TransportError:
+                    raise none from None
                 raise TransportError(f"the service is running but has published no estimate on "
                                      f"{keys.estimate(prefix)} yet (mission {health.get('mission')!r}, "
                                      f"health {health.get('status')!r})") from None

@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -66,7 +66,7 @@ def free_tcp_port() -> int:
 class DemoOptions:
     out: Path = Path("out/demo")
     camera: bool = False
-    steps: int = 120
+    steps: int | None = None     # None: the scenario's steps
     seed: int = 1
     scenario: str = "paper-2016"
     criterion: str = "posterior-d"
@@ -120,6 +120,8 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
     """Run the mission of ``opts``; ``view``: a started live view, fed with the service's
     outputs, the truth and the camera frames."""
     scenario = load_scenario(opts.scenario)
+    if opts.steps is None:
+        opts = replace(opts, steps=scenario.steps)
     vehicles = tuple(range(1, scenario.n_vehicles + 1))    # a fleet scenario's every vehicle
     journal = opts.out / "journal.db"
     # validated before anything is written
@@ -217,8 +219,9 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
     result = DemoResult(completed=mission.get("state") == "completed", steps=sum(mission.get("steps", {}).values()),
                         estimate=estimate, source=src, error=error, sigma_axes=axes, wall_s=round(wall, 2),
                         criterion=opts.criterion, journal=str(journal), bearings=int(est.get("bearings") or 0),
-                        reason=(f"timed out after {opts.timeout:g} s (mission {mission.get('state', '?')}: "
-                                f"{mission.get('reason', '')})" if timed_out else mission.get("reason", "")),
+                        reason=(f"timed out after {opts.timeout:g} s (mission {mission.get('state', '?')}"
+                                + (f": {mission['reason']}" if mission.get("reason") else "") + ")"
+                                if timed_out else mission.get("reason", "")),
                         truth=truth, observable=bool(est.get("observable")),
                         estimate_reason=str(est.get("reason") or ""))
     (opts.out / "result.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")

@@ -104,11 +104,12 @@ class BearingIntake:
         if not vs.registered:
             # valid but early (Zenoh keys are not ordered against each other): kept until the
             # vehicle's first position (and its heading), at most MAX_EARLY of them
+            what = "position" if vs.first_position is None else "heading (its ATTITUDE)"
             if len(vs.early) >= MAX_EARLY:
-                self.reject("bearing", f"vehicle {b.vehicle} has no position yet ({MAX_EARLY} bearings waiting)")
+                self.reject("bearing", f"vehicle {b.vehicle} has no {what} yet ({MAX_EARLY} bearings waiting)")
                 return
             vs.early.append(b)
-            self.counters["bearing.before_position"] += 1
+            self.counters["bearing.before_position" if vs.first_position is None else "bearing.before_heading"] += 1
             return
         self._check_bearing(vs, b, now)
 

@@ -30,7 +30,7 @@ def test_client_reads_and_commands_the_service(tmp_path, capsys):
     ep = m.pair.endpoint
     try:
         with Service(m.config, session=m.pair.a) as svc:
-            code, _, err = client(capsys, ep, "--timeout", "1", "estimate")   # before its first estimate
+            code, _, err = client(capsys, ep, "--timeout", "3", "estimate")   # before its first estimate
             assert code == 1 and err.count("\n") == 1, err
             assert "the service is running but has published no estimate" in err and "'idle'" in err, err
             m.start_sims()
@@ -64,6 +64,9 @@ def test_client_without_a_service_says_where_it_looked(capsys):
     assert main(["client", "--zenoh-connect", ep, "--timeout", "0.5", "status"]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no reply on robustloc/service/health" in err and ep in err
+    assert main(["client", "--zenoh-connect", ep, "--timeout", "0.5", "estimate"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no reply on robustloc/estimate" in err, err
     assert main(["client", "--zenoh-connect", ep, "--timeout", "0.5", "mission", "pause"]) == 1
     err = capsys.readouterr().err
     assert err.startswith("robustloc client: error: no reply on robustloc/service/mission"), err

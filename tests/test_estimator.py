@@ -630,3 +630,51 @@ def test_the_implicit_estimators_covariance_is_unknown_until_its_range_is_bounde
     near = E.make_estimator("implicit")
     s, _ = drive(near, 120, seed=4)
     assert s[-1].observable and s[-1].known_cov is not None
+
+
+def test_an_indeterminate_system_qr_also_refuses_is_a_named_failure_rolled_back():
+    """Cholesky calls the system indeterminate, the estimator switches to QR, and QR's
+    smoother refuses it too: the update is a failure as before (named, rolled back,
+    nothing lost), QR is kept, and the estimator goes on."""
+    est = E.GraphEstimator()
+    snaps, u = drive(est, 40, seed=6)
+    good = snaps[-1]
+    message = f"\nIndeterminate linear system detected while working near variable\n{E.SOURCE_KEY} (Symbol: s0).\n"
+
+    class Fails:
+        """The real smoother, except that its first update (with the source entering, when
+        ``entry_only``) raises GTSAM's error."""
+
+        def __init__(self, real, entry_only=True):
+            self.real, self.failed, self.entry_only = real, False, entry_only
+
+        def update(self, graph, values, *args):
+            if not self.failed and (values.exists(E.SOURCE_KEY) or not self.entry_only):
+                self.failed = True
+                raise RuntimeError(message)
+            return self.real.update(graph, values, *args)
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+
+    real_new = est._new_smoother
+    made = []
+
+    def new_smoother():           # the first smoother QR builds refuses the source's entry too
+        s = real_new()
+        made.append(s)
+        return Fails(s) if len(made) == 1 else s
+
+    est._smoother = Fails(est._smoother, entry_only=False)   # Cholesky's: this update
+    est._new_smoother = new_smoother
+    est.add_odometry(1, [0.01, 0.0])
+    est.add_bearing(1, 1.2)
+    s = est.update()
+    assert est.qr_switches == 1 and est._factorization == "QR" and est.failures == 1
+    assert s.failure and "near source" in s.failure and not s.observable
+    assert s.bearings == good.bearings + 1
+    for k in range(3):
+        est.add_odometry(1, [0.0, 0.01])
+        est.add_bearing(1, azimuth(SOURCE, u + [0.01, 0.01 * (k + 1)]))
+        s2 = est.update()
+    assert s2.failure == "" and s2.observable and est.qr_switches == 1

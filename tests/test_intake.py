@@ -317,7 +317,7 @@ def test_the_start_pose_waits_for_the_vehicles_heading_before_a_body_frame_beari
         body = Bearing(vehicle=1, time=1.05, azimuth=-1.886, frame="body", sigma=0.1, seq=1).to_bytes()
         core.handle_bearing_payload(1, body, 10.0)
         core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(1100, 0.5, -0.25, 0, 0, 0, 0)), 10.0)
-        assert not core.vehicles[1].registered and core.counters["bearing.before_position"] == 1
+        assert not core.vehicles[1].registered and core.counters["bearing.before_heading"] == 1
         core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1100, 0, 0, np.pi, 0, 0, 0)), 10.0)
         assert core.vehicles[1].registered
         core.flush(10.0)
