@@ -102,6 +102,14 @@ def liveliness_service(prefix: str) -> str:
     return f"{check_prefix(prefix)}/liveliness/service"
 
 
+def liveliness_service_instance(prefix: str, zid: str) -> str:
+    """Liveliness token announcing one service session (``zid``: its Zenoh id), beside
+    :func:`liveliness_service`: a service tells another on its prefix from itself by it."""
+    if not isinstance(zid, str) or not zid or _FORBIDDEN & set(zid) or "/" in zid:
+        raise InputError(f"a Zenoh id must be one concrete key chunk, got {zid!r}")
+    return f"{liveliness_service(prefix)}/{zid}"
+
+
 def liveliness_vehicle(prefix: str, vehicle: int) -> str:
     """Liveliness token announcing one vehicle."""
     return f"{check_prefix(prefix)}/liveliness/vehicle/{check_vehicle(vehicle)}"

@@ -82,31 +82,33 @@ class SigningConfig:
             raise ConfigError(f"persist_interval must be in (0, 60] s, got {self.persist_interval!r}")
 
 
-def check_key_file_mode(path: str) -> None:
-    """Raise :class:`SecurityError` unless ``path`` is a regular file readable by its owner only."""
+def check_key_file_mode(path: str, what: str = "signing key file") -> None:
+    """Raise :class:`SecurityError` unless ``path`` is a regular file readable by its owner
+    only; the message calls it ``what`` (the flag's key: "bearing key file", ...)."""
     try:
         st = os.stat(path)
     except FileNotFoundError as exc:
-        raise SecurityError(f"signing key file {path!r} does not exist") from exc
+        raise SecurityError(f"{what} {path!r} does not exist") from exc
     except OSError as exc:
-        raise SecurityError(f"cannot stat signing key file {path!r}: {exc.strerror}") from exc
+        raise SecurityError(f"cannot stat {what} {path!r}: {exc.strerror}") from exc
     if not stat.S_ISREG(st.st_mode):
-        raise SecurityError(f"signing key file {path!r} is not a regular file")
+        raise SecurityError(f"{what} {path!r} is not a regular file")
     if st.st_mode & 0o077:
         raise SecurityError(
-            f"signing key file {path!r} has mode {stat.S_IMODE(st.st_mode):04o}; it must be 0600 "
+            f"{what} {path!r} has mode {stat.S_IMODE(st.st_mode):04o}; it must be 0600 "
             f"(chmod 600 {path})"
         )
 
 
-def load_key(path: str) -> bytes:
-    """Read the 32-byte key from ``path`` (raw bytes or 64 hex digits) after the mode check."""
-    check_key_file_mode(path)
+def load_key(path: str, what: str = "signing key file") -> bytes:
+    """Read the 32-byte key from ``path`` (raw bytes or 64 hex digits) after the mode check;
+    errors call it ``what``."""
+    check_key_file_mode(path, what)
     try:
         with open(path, "rb") as fh:
             data = fh.read(4096)
     except OSError as exc:
-        raise SecurityError(f"cannot read signing key file {path!r}: {exc.strerror}") from exc
+        raise SecurityError(f"cannot read {what} {path!r}: {exc.strerror}") from exc
     if len(data) == KEY_LENGTH:
         return bytes(data)
     text = data.strip()
@@ -117,7 +119,7 @@ def load_key(path: str) -> bytes:
             pass
     # do not echo the content: it may be (part of) a secret
     raise SecurityError(
-        f"signing key file {path!r} must hold {KEY_LENGTH} raw bytes or {2 * KEY_LENGTH} hex digits "
+        f"{what} {path!r} must hold {KEY_LENGTH} raw bytes or {2 * KEY_LENGTH} hex digits "
         f"(found {len(data)} bytes)"
     )
 
@@ -141,7 +143,7 @@ class PayloadKeys:
 
     def __init__(self, template: str, vehicles: Iterable[int]) -> None:
         self.template = os.fspath(template)
-        self._keys = {int(v): _Secret(load_key(self.path(v))) for v in vehicles}
+        self._keys = {int(v): _Secret(load_key(self.path(v), "bearing key file")) for v in vehicles}
 
     def path(self, vehicle: int) -> str:
         return self.template.replace(VEHICLE_FIELD, str(int(vehicle)))

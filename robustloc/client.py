@@ -87,6 +87,8 @@ def query(session: zenoh.Session, key: str, payload: dict | None, timeout: float
         for reply in session.get(key, payload=body, timeout=max(left, 0.1)):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
+            if reply.err is not None:   # the service's refusal ({"ok": false, "error": ...}): it is met
+                return reply.err.payload.to_bytes()
         if time.monotonic() >= deadline:
             raise TransportError(f"no reply on {key} within {timeout:g} s: is the service running (or has it "
                                  f"published one yet), and does this session reach it? zenoh {where}")

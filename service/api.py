@@ -58,6 +58,7 @@ REPLY_SCHEMAS = {
                            "vehicles_rebooted": {"type": "array", "items": {"type": "integer"}},
                            "vehicles_not_ready": {"type": "array", "items": {"type": "integer"}},
                            "input_behind": {"type": "boolean"},
+                           "other_services": {"type": "array", "items": {"type": "string"}},
                            "uptime_s": {"type": "number"}, "last_update_age_s": {"type": ["number", "null"]}}},
             _REFUSED],
     },
@@ -186,6 +187,12 @@ class ServiceApi:
         """Answer a ``config`` or ``mission`` queryable request with a payload (JSON bytes):
         ``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``; every refusal is counted."""
         try:
+            if name in ("state", "health") and payload:
+                # reads: a payload makes a get a write, and these have nothing to write (whatever
+                # the payload is: JSON or not, small or large, the answer is this one)
+                why = f"service/{name} is read-only: a get with a payload is a write; send it without one"
+                self.reject(name, why)
+                raise ConfigError(why)
             if len(payload) > MAX_PAYLOAD:
                 self.reject(name, f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
                 raise ConfigError(f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
@@ -196,11 +203,6 @@ class ServiceApi:
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 self.reject(name, f"request is not JSON: {exc}")
                 raise ConfigError(f"request is not JSON: {exc}") from exc
-            if name in ("state", "health"):
-                # reads: a payload makes a get a write, and these have nothing to write
-                why = f"service/{name} is read-only: a get with a payload is a write; send it without one"
-                self.reject(name, why)
-                raise ConfigError(why)
             if name == "config":
                 return {"ok": True, "config": self.change_config(request)}
             if name == "mission":
@@ -277,6 +279,18 @@ class ServiceApi:
                 "paused_by_operator": self.counters.get("vehicle.paused_by_operator", 0), "uptime_s": round(now - self.started_wall, 3),
                 "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),
                 "estimator_failures": self.counters.get("estimator.failures", 0)}
+
+
+def health_now(health: dict[str, Any], problems: list[str], worker_alive: bool, uptime_s: float,
+               last_update_age_s: float | None, **fields: Any) -> dict[str, Any]:
+    """The ``service/health`` reply as of the moment a get is answered: ``health`` (the
+    worker's last snapshot, made with ``worker_alive=True``) with ``problems`` (the worker not
+    alive, the journal writer stalled, another service on the prefix) leading its reasons,
+    the status they make, and the ages computed now; ``fields`` are added as they are."""
+    reasons = list(problems) + list(health.get("reasons", []))
+    return dict(health, status="degraded" if reasons else "ok", reasons=reasons, worker_alive=worker_alive,
+                uptime_s=round(uptime_s, 3),
+                last_update_age_s=None if last_update_age_s is None else round(last_update_age_s, 3), **fields)
 
 
 def _no_constant(name: str) -> float:

@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from robustloc.bridges import keys
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.mission import MissionModel
 from robustloc.graphs.planner import REFINE_SCORED
@@ -226,8 +227,12 @@ def _validate(c: ServiceConfig) -> None:
         _coerce(name, getattr(c, name))
     if c.mission_model is not None and not isinstance(c.mission_model, MissionModel):
         raise ConfigError(f"mission_model must be a MissionModel, got {c.mission_model!r}")
-    if not c.prefix or any(ch in c.prefix for ch in "*$?# ") or c.prefix.startswith("/") or c.prefix.endswith("/"):
-        raise ConfigError(f"prefix {c.prefix!r} must be a plain Zenoh key (no wildcards, no leading/trailing '/')")
+    try:
+        keys.check_prefix(c.prefix)
+    except InputError as exc:
+        raise ConfigError(f"prefix: {exc}") from exc
+    if " " in c.prefix:   # a concrete key, and one a shell and a get on the command line take as is
+        raise ConfigError(f"prefix {c.prefix!r} must not contain spaces")
     if not c.vehicles or len(set(c.vehicles)) != len(c.vehicles):
         raise ConfigError(f"vehicles must be a non-empty list of distinct system ids, got {list(c.vehicles)}")
     for v in c.vehicles:

@@ -43,7 +43,8 @@ from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
-from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError
+from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, TransportError
+from robustloc.service.api import health_now
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.heap import pin_mmap_threshold
@@ -53,6 +54,7 @@ from robustloc.service.journal import (
     check_creatable_dir,
     check_journal_path,
     check_single_writer,
+    make_dir,
 )
 from robustloc.service.vehicles import Link
 
@@ -75,6 +77,11 @@ DRAIN_BATCH = 4096
 BEARING_CHANNEL = 4096
 ENQUEUE_POLL = 0.1       # s between a waiting callback's checks that the worker still drains (else it drops)
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
+#: s a liveliness get waits for another service's token on the prefix before the start goes on
+RIVAL_PROBE = 1.0
+#: s a request queued for the worker (a write, a mission status) waits before it is answered
+#: with an error instead (the worker stuck: a stalled journal write); the client waits 10 s
+QUERY_TIMEOUT = 5.0
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
 #: what the service publishes; each key also answers a get with its latest sample(s)
 PUBLISHED = ("estimate", "plan", "diagnostics")
@@ -134,6 +141,9 @@ class _ZenohOutputs:
                 log.exception("output listener %r failed", listener)
 
     def send(self, vehicle: int, msg: Any) -> None:
+        if self.svc.other_services():   # two services on one prefix: neither commands (Service.health)
+            self.svc.withheld += 1
+            return
         self.svc.links[vehicle].send(msg)
 
     def commands_sent(self) -> None:
@@ -158,6 +168,8 @@ class Service:
         self._own_session = session is None
         # everything that can refuse the start is checked before anything is written: the key
         # files (mode, size), the scenario, the Zenoh settings, the journal's path and its lock
+        # (start() checks the prefix for another service, then removes what it created if a
+        # later check, such as the journal's own vehicle set, refuses)
         if config.signing_key:
             load_key(config.signing_key)
         if config.bearing_key:
@@ -179,6 +191,17 @@ class Service:
         #: every key the service answers gets on, in declaration order (see _refused_wildcard_write)
         self._query_keys: list[zenoh.KeyExpr] = []
         self._token = None
+        self._instance_token = None
+        self._liveliness_sub = None
+        #: Zenoh ids of the other services whose liveliness token is on this prefix (none: commanding)
+        self._others: set[str] = set()
+        self._others_lock = threading.Lock()
+        self.withheld = 0   # commands not sent because another service was on the prefix
+        #: requests queued for the worker: id -> (monotonic s queued, name, query); the worker or
+        #: the expiry (the heartbeat thread) takes each out, and only the one that does answers it
+        self._queries: dict[int, tuple[float, str, Any]] = {}
+        self._queries_lock = threading.Lock()
+        self._next_query = 0
         self._queue: queue.Queue = InputQueue(MAX_QUEUE, MAX_QUEUE_BYTES)
         self._stop = threading.Event()
         self._stopped = threading.Event()
@@ -211,11 +234,15 @@ class Service:
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Service":
+        created = _absent(self._start_files())
         try:
             if self.session is None:
                 settings = zenoh_settings(self.config)
                 self.session = open_session(settings)
                 self.zenoh_where = describe(settings)
+            self._refuse_other_service()   # before anything is written
+            if self.tlog_dir is not None:
+                make_dir(self.tlog_dir, "tlog directory")
             self.journal = Journal(self.config.journal, exclusive=True)
             p = self.config.prefix
             signing = None
@@ -251,9 +278,13 @@ class Service:
             self._pumps.append(pump)
             for name in keys.SERVICE_QUERYABLES:
                 self._declare_queryable(keys.service_queryable(p, name), lambda q, name=name: self._on_query(name, q))
+            self._watch_other_services()
             self._token = self.session.liveliness().declare_token(keys.liveliness_service(p))
+            self._instance_token = self.session.liveliness().declare_token(
+                keys.liveliness_service_instance(p, str(self.session.zid())))
         except BaseException:
             self._teardown()
+            _remove(created)   # a refused start leaves nothing behind
             raise
         self._refresh_snapshots()
         # the journal's writer and the Zenoh callbacks need the GIL for a few microseconds
@@ -293,12 +324,13 @@ class Service:
         for t in self._pumps:   # their channels ended with the subscribers
             t.join(5)
         self._pumps = []
-        if self._token is not None:
-            try:
-                self._token.undeclare()
-            except zenoh.ZError:
-                pass
-            self._token = None
+        for handle in (self._token, self._instance_token, self._liveliness_sub):
+            if handle is not None:
+                try:
+                    handle.undeclare()
+                except zenoh.ZError:
+                    pass
+        self._token = self._instance_token = self._liveliness_sub = None
         for link in self.links.values():
             link.close()
         self.links = {}
@@ -337,9 +369,87 @@ class Service:
             return dict(self._state)
 
     def health(self) -> dict[str, Any]:
-        """The ``service/health`` reply, as a get would have it (a copy)."""
+        """The ``service/health`` reply, as a get would have it, computed now: the worker's
+        last snapshot, with whatever stops the service from working now (the worker not
+        alive, the journal writer stalled, another service on the prefix) leading its
+        reasons, and the ages as of now."""
         with self._snapshot_lock:
-            return dict(self._health, worker_alive=self.worker_alive())
+            health = dict(self._health)
+        core = self.core
+        if core is None:
+            return health
+        others = self.other_services()
+        problems = self.worker_problems() + [
+            f"another service on prefix {self.config.prefix} (zenoh id {zid}): no command is sent until it goes"
+            for zid in others]
+        now = core.clock()
+        last = core.last_update_wall
+        return health_now(health, problems, self.worker_alive(), now - core.started_wall,
+                          None if last is None else now - last, other_services=others)
+
+    def worker_problems(self) -> list[str]:
+        """Why the worker is not working now (empty when it is): it has not looped for
+        WATCHDOG s, or it ended; the journal writer has had a write waiting that long."""
+        out = []
+        if self._alive < 0:
+            out.append(f"the worker is not alive (it ended: {self.error!r})")
+        elif not self.worker_alive():
+            out.append(f"the worker is not alive (it has not looped for {time.monotonic() - self._alive:.1f} s)")
+        journal = self.journal
+        waiting = None if journal is None else journal.write_waiting_s()
+        if waiting is not None and waiting > WATCHDOG:
+            out.append(f"the journal writer (pid {journal.writer_pid}) has not made a write durable "
+                       f"for {waiting:.1f} s")
+        return out
+
+    def other_services(self) -> list[str]:
+        """Zenoh ids of the other services whose liveliness token is on this prefix."""
+        with self._others_lock:
+            return sorted(self._others)
+
+    def _start_files(self) -> list[Path]:
+        """What start() may create: the journal, its SQLite sidecars and lock, the tlog folder."""
+        j = str(self.config.journal)
+        return [Path(j + suffix) for suffix in ("", "-wal", "-shm", ".lock")] + (
+            [] if self.tlog_dir is None else [self.tlog_dir / f"vehicle-{v}.tlog" for v in self.config.vehicles]
+            + [self.tlog_dir])
+
+    def _refuse_other_service(self) -> None:
+        """ConfigError if another service's liveliness token is on this prefix: one service
+        per prefix (two would drive the same vehicles, both as system ``system_id``)."""
+        key = keys.liveliness_service(self.config.prefix)
+        try:
+            replies = list(self.session.liveliness().get(f"{key}/**", timeout=RIVAL_PROBE))
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot ask Zenoh for the services on {key}: {exc}") from exc
+        found = sorted({str(r.ok.key_expr) for r in replies if r.ok is not None})
+        if found:
+            token = next((k for k in found if k != key), found[0])
+            raise ConfigError(f"another robustloc service runs on prefix {self.config.prefix} (liveliness token "
+                              f"{token}): one service per prefix; stop it, or use another --prefix")
+
+    def _watch_other_services(self) -> None:
+        """Follow the other services' tokens on this prefix (one that appears while this one
+        runs: a start race, or a peer link that joins two networks)."""
+        own = str(self.session.zid())
+        base = keys.liveliness_service(self.config.prefix)
+
+        def on_token(sample: zenoh.Sample) -> None:
+            zid = str(sample.key_expr)[len(base) + 1:]
+            if zid == own or not zid:
+                return
+            with self._others_lock:
+                before = set(self._others)
+                (self._others.add if sample.kind == zenoh.SampleKind.PUT else self._others.discard)(zid)
+                changed = self._others != before
+            if changed:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    log.warning("another service on prefix %s (zenoh id %s): no command is sent until it goes",
+                                self.config.prefix, zid)
+                else:
+                    log.warning("the other service on prefix %s (zenoh id %s) has gone", self.config.prefix, zid)
+
+        self._liveliness_sub = self.session.liveliness().declare_subscriber(f"{base}/*", on_token, history=True)
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the mission is completed or stopped (True) or ``timeout`` s pass."""
@@ -554,7 +664,48 @@ class Service:
                     body = {"state": self._state, "config": self._state.get("config", {})}[name]
             query.reply(keys.service_queryable(self.config.prefix, name), json.dumps(body).encode())
             return
-        self._enqueue(("query", name, query, payload))
+        problems = self.worker_problems()
+        if problems:   # nobody would answer it: say so now, and do nothing
+            self._refuse_query(name, query, problems)
+            return
+        self._queue_request(name, query, payload)
+
+    def _queue_request(self, name: str, query: zenoh.Query, payload: bytes) -> None:
+        """Hand a request to the worker, to be answered by it or, after QUERY_TIMEOUT s, by
+        its expiry (:meth:`_expire_queries`)."""
+        with self._queries_lock:
+            qid = self._next_query
+            self._next_query += 1
+            self._queries[qid] = (time.monotonic(), name, query)
+        self._enqueue(("query", name, query, payload, qid))
+
+    def _take_query(self, qid: int) -> bool:
+        """Take request ``qid`` to answer it (False: it was answered already, by its expiry)."""
+        with self._queries_lock:
+            return self._queries.pop(qid, None) is not None
+
+    def _refuse_query(self, name: str, query: zenoh.Query, problems: list[str]) -> None:
+        why = f"service/{name}: not answered, nothing done: {'; '.join(problems)}"
+        query.reply_err(json.dumps({"ok": False, "error": why}).encode())
+        query.drop()
+        self._enqueue_nowait(("refused", name, why))
+
+    def _expire_queries(self, now: float) -> None:
+        """Answer with an error each request that has waited QUERY_TIMEOUT s for the worker
+        (which then skips it: nothing is done)."""
+        with self._queries_lock:
+            late = [qid for qid, (t, _n, _q) in self._queries.items() if now - t > QUERY_TIMEOUT]
+            expired = [self._queries.pop(qid) for qid in late]
+        for queued, name, query in expired:
+            self._refuse_query(name, query, self.worker_problems()
+                               or [f"the worker has not taken it in {now - queued:.1f} s (behind on its input)"])
+
+    def _enqueue_nowait(self, item: tuple) -> None:
+        """Hand the worker a count it may lose (the queue full: the worker is behind or stuck)."""
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
 
     # -- worker --------------------------------------------------------------------------
     def _work(self) -> None:
@@ -607,7 +758,8 @@ class Service:
             elif kind == "station":
                 core.handle_other_station(item[1], item[2])
             elif kind == "query":
-                self._answer(core, item[1], item[2], item[3])
+                if self._take_query(item[4]):
+                    self._answer(core, item[1], item[2], item[3])
             elif kind == "refused":   # a request a callback refused at once: counted here
                 core.reject(item[1], item[2])
         except StorageError:
@@ -634,6 +786,8 @@ class Service:
             out["queue.dropped"] = self.dropped
         if self.pushed_back:
             out["queue.pushed_back"] = self.pushed_back
+        if self.withheld:
+            out["command.withheld_other_service"] = self.withheld
         return out
 
     def _refresh_snapshots(self) -> None:
@@ -653,6 +807,7 @@ class Service:
     # -- heartbeat -----------------------------------------------------------------------
     def _heartbeat(self) -> None:
         while True:
+            self._expire_queries(time.monotonic())
             # silent while the worker is unhealthy, so the vehicle's GCS failsafe acts
             if self.worker_alive():
                 for link in list(self.links.values()):
@@ -662,3 +817,19 @@ class Service:
                         log.warning("heartbeat to vehicle %d failed: %s", link.vehicle, exc)
             if self._stop.wait(1.0):
                 return
+
+
+def _absent(paths: list[Path]) -> list[Path]:
+    """Those of ``paths`` that do not exist now."""
+    return [p for p in paths if not os.path.lexists(p)]
+
+
+def _remove(paths: list[Path]) -> None:
+    """Remove ``paths`` (files, then empty folders) where they exist now."""
+    for p in paths:
+        try:
+            p.rmdir() if p.is_dir() else p.unlink()
+        except FileNotFoundError:
+            pass
+        except OSError as exc:   # a folder something else wrote into: left as it is
+            log.warning("cannot remove %s after the refused start: %s", p, exc.strerror or exc)

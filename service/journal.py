@@ -362,6 +362,16 @@ class Journal(JournalReads):
             os.close(self._lock_fd)   # releases the single-writer lock
             self._lock_fd = None
 
+    def write_waiting_s(self) -> float | None:
+        """How long, s, the oldest write sent to the writer process has waited for its reply
+        (None when none waits). Safe from any thread: it only reads. A write waits a few ms;
+        one waiting for seconds means the writer (or its disk) is stalled."""
+        try:
+            oldest = next((d._submitted for d in list(self._pending) if d._op == "write" and not d._done), None)
+        except RuntimeError:   # the deque changed while it was copied: ask again next time
+            return None
+        return None if oldest is None else time.perf_counter() - oldest
+
     @property
     def writer_pid(self) -> int:
         """The writer process's pid (its memory is the service's too: ``benchmarks/ingest.py``)."""

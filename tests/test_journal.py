@@ -208,7 +208,7 @@ def test_service_worker_stops_on_a_journal_failure(tmp_path):
         config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), max_steps=0)
         with Service(config, session=pair.a) as svc:
             svc.journal._query("PRAGMA query_only=1")
-            svc._enqueue(("query", "mission", _NoReply(), b'{"command": "start"}'))
+            svc._queue_request("mission", _NoReply(), b'{"command": "start"}')
             assert wait_until(lambda: svc.error is not None, 5)
             assert isinstance(svc.error, JournalError)
             assert time.monotonic() - svc._alive > WATCHDOG     # the heartbeat thread goes quiet
