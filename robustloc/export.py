@@ -23,7 +23,15 @@ from robustloc.errors import ConfigError
 from robustloc.bridges import messages as m
 from robustloc.schemas import DIALECT, message_schema
 from robustloc.service.core import estimate_message
-from robustloc.service.export import estimate_rows, replay_journal, write_csv, write_tum
+from robustloc.service.export import (
+    estimate_rows,
+    refuse_existing,
+    replay_journal,
+    tum_paths,
+    tum_trajectories,
+    write_csv,
+    write_tum,
+)
 
 FORMATS = ("csv", "mcap", "tum")
 
@@ -47,11 +55,14 @@ def register(sub: Any) -> None:
     p.add_argument("--out", required=True, help="file to write (tum: FILE-vehicle-<id>.tum and FILE-source.tum "
                                                 "beside it, for --out FILE.tum)")
     p.add_argument("--config", help="service TOML file the journal was written with (noise model)")
+    p.add_argument("--force", action="store_true", help="overwrite the output file(s) if they exist (else refused)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     events, timed = replay_journal(args.journal, args.config)
+    refuse_existing(tum_paths(args.out, tum_trajectories(timed)).values() if args.format == "tum" else [args.out],
+                    args.force)
     if args.format == "csv":
         write_csv(args.out, *estimate_rows(timed))
     elif args.format == "tum":

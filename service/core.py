@@ -363,7 +363,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         target = (cur[1] + r * math.cos(heading), cur[2] + r * math.sin(heading))
         if not (math.isfinite(target[0]) and math.isfinite(target[1])):   # as the Plan refuses it: before any change
             raise MessageError(f"plan: field 'target' must be finite, got {target!r} (heading {heading!r})")
-        step = sum(o.steps for o in self.vehicles.values())
+        step = vs.steps   # this vehicle's step the move starts, 0-based (Plan.step)
         if self.config.plan_candidates:
             self._unshown[vs.vehicle] = dec   # its scored grid: :meth:`_shown`, once the target is sent
         vs.target, vs.heading, vs.phase, vs.resends = target, heading, Phase.MOVING, 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -62,6 +63,16 @@ def estimate_rows(timed: Sequence[tuple[float | None, EstimateSnapshot]]) -> tup
             row += list(s.poses[v]) if v in s.poses else ["", "", ""]
         rows.append(row)
     return header, rows
+
+
+def refuse_existing(paths: Iterable[str | Path], force: bool = False) -> None:
+    """ConfigError naming the first of ``paths`` that exists, unless ``force`` (an export
+    overwrites a file only when asked, as ``--foxglove-record`` refuses one)."""
+    if force:
+        return
+    for p in paths:
+        if os.path.lexists(p):
+            raise ConfigError(f"{p} exists: give --force to overwrite it (nothing written)")
 
 
 def write_csv(path: str | Path, header: Sequence[str], rows: Iterable[Sequence[Any]]) -> None:

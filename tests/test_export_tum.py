@@ -50,6 +50,21 @@ def test_export_tum_writes_each_vehicle_and_the_source(tmp_path, capsys):
     assert tuple(src[-1, 1:3]) == pytest.approx(last.source, abs=1e-12)
     # one row per update with a pose (the updates of a mission have distinct wall times)
     assert len(veh) == len({e.step for e in m.estimates if 1 in e.poses})
+    # an existing output is refused (nothing written) unless --force, for every format
+    paths["vehicle-1"].write_text("keep\n")
+    assert main(["export", str(tmp_path / "journal.db"), "--format", "tum", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert f"{paths['vehicle-1']} exists: give --force" in err and len(err.strip().splitlines()) == 1
+    assert paths["vehicle-1"].read_text() == "keep\n"
+    for fmt in ("csv", "mcap"):
+        target = tmp_path / f"est.{fmt}"
+        target.write_text("keep\n")
+        assert main(["export", str(tmp_path / "journal.db"), "--format", fmt, "--out", str(target)]) == 1
+        assert target.read_text() == "keep\n"
+        assert main(["export", str(tmp_path / "journal.db"), "--format", fmt, "--out", str(target), "--force"]) == 0
+        assert target.read_bytes() != b"keep\n"
+    assert main(["export", str(tmp_path / "journal.db"), "--format", "tum", "--out", str(out), "--force"]) == 0
+    assert len(read_tum(paths["vehicle-1"])) == len(veh)
 
 
 def test_tum_rows_keep_time_strictly_increasing():

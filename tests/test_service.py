@@ -230,6 +230,8 @@ def test_two_vehicles_share_one_graph(tmp_path):
     assert state["mission"]["steps"] == {1: 10, 2: 10}
     assert state["estimate"]["bearings"] == 22   # each vehicle's arming look, 10 steps each
     assert {p.vehicle for p in m.plans} == {1, 2}
+    for v in (1, 2):   # Plan.step: the vehicle's own step the move starts, 0 ... max_steps - 1
+        assert [p.step for p in m.plans if p.vehicle == v] == list(range(10))
     final = m.estimates[-1]
     assert set(final.poses) == {1, 2}
 
