@@ -116,8 +116,11 @@ def run(args: argparse.Namespace) -> int:
         cmd = args.client_command
         if cmd == "status":
             health = json.loads(query(session, keys.service_queryable(prefix, "health"), None, args.timeout, where))
-            mission = _answer(query(session, keys.service_queryable(prefix, "mission"), {"command": "status"},
-                                    args.timeout, where), "mission status")
+            raw = query(session, keys.service_queryable(prefix, "mission"), {"command": "status"}, args.timeout, where)
+            mission = json.loads(raw)
+            if isinstance(mission, dict) and mission.get("ok") is False:   # the health says why: print it first
+                _print({"health": health, "mission": None})
+            mission = _answer(raw, "mission status")
             _print({"health": health, "mission": mission["mission"]})
         elif cmd == "estimate":
             _print(json.loads(query(session, keys.estimate(prefix), None, args.timeout, where)))

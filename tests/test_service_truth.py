@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from conftest import free_port, journal_event_count, open_zenoh_pair, wait_until, zenoh_config
 from robustloc.bridges import keys
+from robustloc.cli import main
 from robustloc.client import query
 from robustloc.errors import ConfigError, SecurityError
 from robustloc.service.config import ServiceConfig
@@ -116,7 +117,7 @@ def test_services_that_meet_while_running_both_stop_commanding_until_one_goes(tm
         a.close()
 
 
-def test_health_names_a_stalled_journal_writer_and_requests_get_an_error_reply(tmp_path):
+def test_health_names_a_stalled_journal_writer_and_requests_get_an_error_reply(tmp_path, capsys):
     pair = open_zenoh_pair()
     try:
         with Service(_config(tmp_path, "j.db"), session=pair.a) as svc:
@@ -142,6 +143,13 @@ def test_health_names_a_stalled_journal_writer_and_requests_get_an_error_reply(t
                 reply = json.loads(raw)
                 assert reply["ok"] is False and "not answered, nothing done" in reply["error"]
                 assert "journal writer" in reply["error"]
+                # the operator's command: the degraded health on stdout, the refusal as one line
+                capsys.readouterr()
+                assert main(["client", "--zenoh-connect", pair.endpoint, "status"]) == 1
+                out, err = capsys.readouterr()
+                shown = json.loads(out)
+                assert shown["health"]["status"] == "degraded" and shown["mission"] is None
+                assert len(err.strip().splitlines()) == 1 and "not answered, nothing done" in err
             finally:
                 os.kill(pid, signal.SIGCONT)
             assert wait_until(lambda: svc.worker_alive() and svc.health()["worker_alive"], 10)
