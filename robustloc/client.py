@@ -87,6 +87,8 @@ def query(session: zenoh.Session, key: str, payload: dict | None, timeout: float
         for reply in session.get(key, payload=body, timeout=max(left, 0.1)):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
+            if reply.err is not None:   # the service's refusal ({"ok": false, "error": ...}): it is met
+                return reply.err.payload.to_bytes()
         if time.monotonic() >= deadline:
             raise TransportError(f"no reply on {key} within {timeout:g} s: is the service running (or has it "
                                  f"published one yet), and does this session reach it? zenoh {where}")
@@ -114,8 +116,11 @@ def run(args: argparse.Namespace) -> int:
         cmd = args.client_command
         if cmd == "status":
             health = json.loads(query(session, keys.service_queryable(prefix, "health"), None, args.timeout, where))
-            mission = _answer(query(session, keys.service_queryable(prefix, "mission"), {"command": "status"},
-                                    args.timeout, where), "mission status")
+            raw = query(session, keys.service_queryable(prefix, "mission"), {"command": "status"}, args.timeout, where)
+            mission = json.loads(raw)
+            if isinstance(mission, dict) and mission.get("ok") is False:   # the health says why: print it first
+                _print({"health": health, "mission": None})
+            mission = _answer(raw, "mission status")
             _print({"health": health, "mission": mission["mission"]})
         elif cmd == "estimate":
             try:
