@@ -112,6 +112,8 @@ class FakeVehicle:
 
     def position(self, x: float, y: float) -> None:
         self.link.send(self.link.mav.local_position_ned_encode(self.t_ms, x, y, 0, 0, 0, 0))
+        if self.t_ms == 0:   # its heading, as an autopilot streams it: the start pose waits for it
+            self.link.send(self.link.mav.attitude_encode(self.t_ms, 0, 0, 0.0, 0, 0, 0))
 
     def bearing(self, x: float, y: float) -> float:
         m = wrap_angle(azimuth(SOURCE, [x, y]) + self.rng.uniform(-BOUND, BOUND))

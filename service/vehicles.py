@@ -166,6 +166,7 @@ class VehicleState:
     yaw: float = 0.0
     attitude_seen: bool = False   # an ATTITUDE with a valid yaw has come (the start pose waits for it)
     first_position: tuple[float, float, float] | None = None   # (t, x, y) of the first position: the start pose
+    first_position_wall: float = math.inf   # service clock s when it came
     registered: bool = False
     pose_times: Rows | None = None   # vehicle clock s of each pose (8 bytes a pose)
     first_pose_time: float = -math.inf   # pose_times[0], kept: once spilled it is a read of the file
@@ -622,17 +623,14 @@ class VehicleControl:
         if not vs.registered:
             # the start pose is the first position and the vehicle's heading: a body-frame
             # bearing at it is turned by the heading, so it waits for the vehicle's ATTITUDE
-            # (LOCAL_POSITION_NED often comes first), at most ATTITUDE_GRACE s of its clock; a
-            # world-frame bearing does not (BearingIntake._admit)
+            # (LOCAL_POSITION_NED often comes first), at most ATTITUDE_GRACE s of its clock (or of
+            # the service's: ServiceCore.tick); a world-frame bearing does not (BearingIntake._admit)
             if vs.first_position is None:
-                vs.first_position = (t, x, y)
-            waiting_world = any(b.frame == "world" for b in vs.early)
-            if vs.attitude_seen or waiting_world or t - vs.first_position[0] >= ATTITUDE_GRACE:
-                if not (vs.attitude_seen or waiting_world):
-                    self.counters["vehicle.no_attitude"] += 1
-                    log.warning("vehicle %d: no ATTITUDE in %.0f s of telemetry: its start heading is taken as 0 "
-                                "(a body-frame bearing at the start pose is turned by it)", vehicle, ATTITUDE_GRACE)
+                vs.first_position, vs.first_position_wall = (t, x, y), now
+            if vs.attitude_seen or any(b.frame == "world" for b in vs.early):
                 self._register_and_release(vs, now)
+            elif t - vs.first_position[0] >= ATTITUDE_GRACE:
+                self._register_without_heading(vs, now)
         if vs.phase == Phase.MOVING and vs.target is not None:
             if math.hypot(x - vs.target[0], y - vs.target[1]) <= self._tolerance():
                 # at the target: after a restart the bearing may predate this sample, so any
@@ -644,6 +642,14 @@ class VehicleControl:
             vs.resume_pending = False
             self._resume_vehicle(vs, now)
         self._release_held(vs, now)
+
+    def _register_without_heading(self, vs: VehicleState, now: float) -> None:
+        """No ATTITUDE ATTITUDE_GRACE s after the first position (of the vehicle's clock, or of
+        the service's when its telemetry stopped): the start pose at heading 0, counted."""
+        self.counters["vehicle.no_attitude"] += 1
+        log.warning("vehicle %d: no ATTITUDE %.0f s after its first position: its start heading is taken as 0 "
+                    "(a body-frame bearing at the start pose is turned by it)", vs.vehicle, ATTITUDE_GRACE)
+        self._register_and_release(vs, now)
 
     def _register_and_release(self, vs: VehicleState, now: float) -> None:
         """Register the vehicle's start pose (its first position, its yaw now); then the
