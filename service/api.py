@@ -129,9 +129,11 @@ class ServiceApi:
                               f"(limit {1e3 * PLAN_CPU_LIMIT:.0f} ms)")
 
     def mission_command(self, command: str | None, vehicle: int | None = None) -> dict[str, Any]:
-        """start, pause, resume, stop or status. ``{"command": "resume", "vehicle": N}`` also
-        hands vehicle N back from its operator (the only way a paused-by-operator vehicle is
-        commanded again); a resume without a vehicle leaves operators' vehicles alone."""
+        """start, pause, resume, stop or status. ``{"command": "resume", "vehicle": N}`` hands
+        vehicle N alone back to the running mission (from its operator: the only way a
+        paused-by-operator vehicle is commanded again; or held for want of bearings); it is
+        refused while the mission is not running, which ``resume`` or ``start`` does. A resume
+        without a vehicle leaves operators' vehicles alone."""
         now = self.clock()
         vs_one = None
         if vehicle is not None:
@@ -143,6 +145,8 @@ class ServiceApi:
                 raise ConfigError(why)
         if command in (None, "", "status"):
             pass
+        elif vs_one is not None:
+            self._resume_vehicle_request(vs_one, now)
         elif command == "start" or command == "resume":
             if self.mission == Mission.COMPLETED:
                 self.reject("mission", f"{command}: mission already {self.mission}")
@@ -155,18 +159,10 @@ class ServiceApi:
                        f"the mission stays {self.mission}: start a new --journal to drive them again")
                 self.reject("mission", why)
                 raise ConfigError(why)
-            if vs_one is not None and vs_one.control == Control.OPERATOR:
-                self.release_operator(vs_one, now, f"resume request for vehicle {vehicle}")
             if self.mission != Mission.RUNNING:
                 self._set_mission(Mission.RUNNING, command)
             for vs in self.vehicles.values():
-                if vs.phase == Phase.NO_BEARINGS and vs.control == Control.SERVICE:
-                    # another max_moves_without_bearing moves (a sensor that measures only
-                    # on arrival): journaled, so a restore counts the same
-                    why = f"{command}: vehicle {vs.vehicle} held for want of bearings may move again"
-                    self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": why},
-                                        vehicle=vs.vehicle)
-                    self._count_blind_afresh(vs, why)
+                self._unhold_on_request(vs, command)
                 if vs.link == Link.READY:
                     self._resume_vehicle(vs, now)
         elif command == "pause":
@@ -181,6 +177,38 @@ class ServiceApi:
             self.reject("mission", f"unknown mission command {command!r}")
             raise ConfigError(f"unknown mission command {command!r}: use start, pause, resume, stop or status")
         return self.mission_status()
+
+    def _resume_vehicle_request(self, vs: Any, now: float) -> None:
+        """``{"command": "resume", "vehicle": N}``: vehicle N alone goes on with the running
+        mission (the others and the mission's state are untouched); ConfigError if the
+        mission is not running or the vehicle rebooted."""
+        v = vs.vehicle
+        why = None
+        if vs.phase == Phase.OUT:
+            why = (f"cannot resume vehicle {v}: it rebooted and is out of the mission (a rebooted vehicle never "
+                   "rejoins: start a new --journal to drive it again)")
+        elif self.mission != Mission.RUNNING:
+            why = (f"cannot resume vehicle {v}: the mission is {self.mission}"
+                   + (f" ({self.mission_reason}): nothing is left to drive" if self.mission == Mission.COMPLETED
+                      else '; send {"command": "resume"} (or "start") for the mission first, then this vehicle'))
+        if why is not None:
+            self.reject("mission", why)
+            raise ConfigError(why)
+        if vs.control == Control.OPERATOR:
+            self.release_operator(vs, now, f"resume request for vehicle {v}")
+        self._unhold_on_request(vs, "resume")
+        if vs.link == Link.READY:
+            self._resume_vehicle(vs, now)
+
+    def _unhold_on_request(self, vs: Any, command: str) -> None:
+        """A start or resume gives ``vs``, if held for want of bearings, another
+        max_moves_without_bearing moves (a sensor that measures only on arrival): journaled,
+        so a restore counts the same."""
+        if vs.phase == Phase.NO_BEARINGS and vs.control == Control.SERVICE:
+            why = f"{command}: vehicle {vs.vehicle} held for want of bearings may move again"
+            self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": why},
+                                vehicle=vs.vehicle)
+            self._count_blind_afresh(vs, why)
 
     def request(self, name: str, payload: bytes) -> dict[str, Any]:
         """Answer a ``config`` or ``mission`` queryable request with a payload (JSON bytes):

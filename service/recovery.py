@@ -21,6 +21,7 @@ import logging
 from dataclasses import asdict
 from typing import Any
 
+from robustloc.bridges.autopilot import GUIDED
 from robustloc.bridges.messages import Plan
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
@@ -28,7 +29,7 @@ from robustloc.graphs.mission import MissionModel
 from robustloc.graphs.records import BEARING_STD_MAX
 from robustloc.service.config import ESTIMATOR_KEYS, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.journal import JournalEvent
-from robustloc.service.vehicles import Control, Mission, Phase, VehicleState, bearing_key
+from robustloc.service.vehicles import Control, Link, Mission, Phase, VehicleState, bearing_key
 
 log = logging.getLogger(__name__)
 
@@ -202,8 +203,13 @@ class Recovery:
                 continue
             if ev.kind == "control":
                 vs = self.vehicles.get(ev.vehicle)
-                if vs is not None:
+                if vs is not None and "link" in p:
+                    self._restore_link(vs, p)
+                elif vs is not None:
+                    was = vs.control
                     vs.control, vs.control_reason = Control(p["control"]), p.get("reason", "")
+                    if Control.OPERATOR in (was, vs.control):   # the state it is in is an operator's
+                        vs.left_as, vs.own_change, vs.journaled_link = None, None, None
                     if vs.control == Control.SERVICE:   # handed back (a resume): count afresh, as live
                         vs.blind_moves = 0
                 continue
@@ -246,7 +252,7 @@ class Recovery:
                     vs.phase, vs.target, vs.plan_time = Phase.IDLE, None, None
                     completing.append(vs)
         for vs in self.vehicles.values():
-            if self.config.max_steps and vs.steps >= self.config.max_steps:
+            if self.config.max_steps and vs.steps >= self.config.max_steps and vs.phase != Phase.OUT:
                 vs.phase = Phase.DONE
         restored = dict(self.last_plan)
         if plan_from and not planned:
@@ -264,6 +270,23 @@ class Recovery:
                                        "estimator": self.config.estimator_dict()})
         log.info("restored from journal %s: %d events, %d bearings, mission %s", self.journal.path,
                  len(events), len(self.est.bearings), self.mission)
+
+    def _restore_link(self, vs: VehicleState, p: dict[str, Any]) -> None:
+        """A journaled link fact of ``vs`` (:meth:`VehicleControl._link_fact`): ``ready`` (the
+        service had it GUIDED and armed) and ``own-change`` (then sent it its own HOLD, RTL or
+        disarm) are what its first heartbeat after this restart is judged against, as one
+        after a lost link (:attr:`VehicleState.left_as`); ``rebooted``: out of the mission for
+        good, never commanded again."""
+        link = p["link"]
+        vs.journaled_link = link
+        if link == "ready":
+            vs.left_as, vs.own_change = (GUIDED, True), None
+        elif link == "own-change":
+            vs.left_as = vs.left_as or (GUIDED, True)
+            vs.own_change = (p.get("mode"), p.get("armed"), self.clock())
+        elif link == "rebooted":
+            vs.link, vs.phase, vs.target, vs.plan_time = Link.REBOOTED, Phase.OUT, None, None
+            vs.left_as, vs.own_change = None, None
 
     def _build_from(self, config: ServiceConfig) -> None:
         """Take ``config`` (resolved) as the service's, and rebuild the estimator when it

@@ -101,6 +101,9 @@ TARGET_REPORT_M = 0.05
 TARGET_REPORT_REL = 1e-3
 #: the service's own targets remembered per vehicle until one it sent later is reported
 OWN_TARGETS = 64
+#: the modes an autopilot's failsafe enters (ArduPilot Rover FS_ACTION: Hold, RTL, SmartRTL),
+#: armed: only these, seen just after the service's link came back, can be its own failsafe's
+FAILSAFE_MODES = frozenset((autopilot.Mode.HOLD, autopilot.Mode.RTL, autopilot.Mode.SMART_RTL))
 
 
 class Link(enum.StrEnum):
@@ -179,7 +182,13 @@ class VehicleState:
     arrival_wall: float = 0.0
     ready_wall: float = 0.0          # wall when the link last became ready
     commanded: bool = False          # the service has had it ready (GUIDED, armed) since it started
-    back_wall: float | None = None   # wall when its heartbeat last came back after a loss
+    back_wall: float | None = None   # wall when its heartbeat last came back after a loss (or a restart of ours)
+    back_after_restart: bool = False  # ... and that was the service's restart, not a lost link
+    #: (mode, armed) the journal says the service last left the vehicle in (GUIDED, armed once
+    #: it was ready), set by a restart and judged against by its first heartbeat; None when the
+    #: journal shows no such state (never configured, or an operator's since)
+    left_as: tuple[int, bool] | None = None
+    journaled_link: str | None = None   # the last link fact journaled of it: ready, own-change, rebooted
     unix_offset: float | None = None  # s: Unix time - boot time, from its SYSTEM_TIME
     origin: tuple[float, float, float] | None = None   # its EKF origin (lat deg, lon deg, alt m), GPS_GLOBAL_ORIGIN
     origin_wall: float | None = None  # wall of its first heartbeat, then of the last request for the origin
@@ -542,7 +551,10 @@ class VehicleControl:
         vs.hb_wall = now
         if vs.origin_wall is None:
             vs.origin_wall = now
-        before = None if vs.mode is None else (vs.mode, vs.armed)
+        # the first heartbeat after a restart of ours is judged against what the journal says
+        # the service left the vehicle in, as one after a lost link against the last one heard
+        restored = vs.mode is None and vs.left_as is not None
+        before = vs.left_as if restored else None if vs.mode is None else (vs.mode, vs.armed)
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed
@@ -552,6 +564,8 @@ class VehicleControl:
         if vs.shows_own(vs.mode, vs.armed):
             own_mode, own_disarm = vs.own_change[0] is not None, vs.own_change[1] is False
             vs.own_change = None
+        if restored:   # a journaled change of its own that this heartbeat does not show never will
+            vs.own_change, vs.left_as = None, None
         # while a mission runs the service only asks for GUIDED and for arming, and for the
         # changes it expects in own_change (its on_complete action, a hold for want of
         # bearings; the vehicle is then configured again): a change to another mode, or a
@@ -570,22 +584,34 @@ class VehicleControl:
             # journal, the vehicle may have rebooted meanwhile: see its clock go on first
             vs.clock_checked = not (vs.telemetry or vs.pose_times)
             vs.link = Link.CONFIGURING
-            if back:
-                vs.back_wall = now
-            elif self.mission == Mission.IDLE and self.config.autostart:
+            if back or restored:   # the service's link to it was down: lost, or the service was
+                vs.back_wall, vs.back_after_restart = now, restored
+            elif vs.armed and vs.mode not in (GUIDED, autopilot.Mode.INITIALISING):
+                # armed in a pilot's mode when first heard, and not by the service (the
+                # journal shows it left it no such state): its operator's. Armed in GUIDED,
+                # the mode an autopilot takes a guidance computer's targets in, it waits for
+                # one (the service's earlier session, or an operator who set it up for it)
+                self._operator_takeover(vs, f"armed in mode {vs.mode} when first heard: armed by someone else, "
+                                            "not by the service")
+            if not back and self.mission == Mission.IDLE and self.config.autostart:
                 self._set_mission(Mission.RUNNING, f"autostart: vehicle {vehicle} heard")
         if (uncommanded or (vs.link == Link.READY and not guided)) and self._commanding(vs):
             # the service did not command this: a pilot, a ground station, a failsafe, a reboot.
-            # Seen just after the link came back (heartbeats of the outage arrive first), it is
-            # most likely the vehicle's failsafe for the service's own lost link.
-            own = vs.back_wall is not None and now - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
+            # Seen just after the link came back, or on the service's restart (heartbeats of
+            # the outage arrive first), a failsafe's mode, still armed, is most likely the
+            # vehicle's failsafe for the service's own lost link (FAILSAFE_MODES); a disarm or
+            # a pilot's mode never is
+            back = vs.back_wall is not None and now - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
+            own = back and vs.armed and vs.mode in FAILSAFE_MODES
             if vs.link == Link.READY:
                 log.warning("vehicle %d left GUIDED/armed (mode %s armed %s)", vehicle, vs.mode, vs.armed)
                 vs.link = Link.CONFIGURING
                 vs.clock_checked = not (vs.telemetry or vs.pose_times)
             if not (own and self.config.auto_resume_after_own_failsafe):
+                where = ("" if not back else " while the service was down" if vs.back_after_restart
+                         else " while its link was lost")
                 self._operator_takeover(vs, f"left GUIDED/armed (mode {vs.mode}, armed {vs.armed}) without a "
-                                            "command of the service" + (" while its link was lost" if own else ""))
+                                            "command of the service" + where)
         if vs.link == Link.CONFIGURING:
             self._configure(vs, now)
 
@@ -675,17 +701,24 @@ class VehicleControl:
         newest = vs.newest_time
         log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, newest)
         self.counters["vehicle.rebooted"] += 1
-        vs.link, vs.phase, vs.target, vs.arrival_time = Link.REBOOTED, Phase.OUT, None, None
+        # journaled (with the mission's stop it causes, in one transaction): a restart keeps it out
+        fact = ("control", vs.vehicle, self._link_fact(vs, "rebooted", f"its clock went back from {newest:.3f} s "
+                                                                        f"to {t:.3f} s"))
+        vs.phase = Phase.OUT
+        stops = self.mission in (Mission.RUNNING, Mission.PAUSED) and all(
+            o.phase == Phase.OUT for o in self.vehicles.values())
+        if not stops:
+            self.journal.append_many([fact])
+        vs.link, vs.target, vs.arrival_time = Link.REBOOTED, None, None
         for b in [h for _w, h in vs.held] + vs.suspect:
             self.reject("bearing", f"vehicle {vs.vehicle} rebooted: bearing at {b.time:.3f} s not used", publish=False)
         vs.held, vs.suspect = [], []
         self.reject("vehicle", f"vehicle {vs.vehicle} rebooted (its clock went back from {newest:.1f} s "
                                f"to {t:.1f} s): out of the mission, no longer commanded")
-        if self.mission in (Mission.RUNNING, Mission.PAUSED):
-            if all(o.phase == Phase.OUT for o in self.vehicles.values()):
-                self._set_mission(Mission.STOPPED, "every vehicle rebooted")
-            else:
-                self._check_completion()
+        if stops:
+            self._set_mission(Mission.STOPPED, "every vehicle rebooted", also=[fact])
+        elif self.mission in (Mission.RUNNING, Mission.PAUSED):
+            self._check_completion()
 
     def _configure(self, vs: VehicleState, now: float) -> None:
         """Toward GUIDED and armed: observe, and command only a vehicle the service
@@ -698,6 +731,8 @@ class VehicleControl:
             vs.own_change = None   # no heartbeat showed it: lost on the way, or refused
             self.counters["vehicle.own_change_unseen"] += 1
         if vs.mode == GUIDED and vs.armed and vs.control == Control.SERVICE:
+            if vs.journaled_link != "ready":   # a restart judges the vehicle against it (left_as)
+                self.journal.append("control", self._link_fact(vs, "ready", "GUIDED and armed"), vehicle=vs.vehicle)
             vs.link, vs.ready_wall, vs.commanded = Link.READY, now, True
             vs.configure_commands = 0
             log.info("vehicle %d ready (GUIDED, armed)", vs.vehicle)
@@ -751,12 +786,14 @@ class VehicleControl:
             self._set_mission(Mission.COMPLETED, f"step budget met: {self.config.max_steps} steps per vehicle"
                               + (f" (vehicles {out} rebooted and left)" if out else ""))
 
-    def _set_mission(self, state: Mission, reason: str) -> None:
+    def _set_mission(self, state: Mission, reason: str, also: list | None = None) -> None:
+        """Enter ``state`` because of ``reason``, journaled first (with the events ``also``,
+        (kind, vehicle, payload), in the same transaction)."""
         ending = state in (Mission.COMPLETED, Mission.STOPPED) and self.mission in (Mission.RUNNING, Mission.PAUSED)
         event = {"state": state, "reason": reason}
         if ending:
             event["on_complete"] = self.config.on_complete
-        self.journal.append("mission", event)
+        self.journal.append_many(list(also or []) + [("mission", None, event)])
         self.mission, self.mission_reason = state, reason
         log.info("mission %s: %s", state, reason)
         if ending:
@@ -768,18 +805,37 @@ class VehicleControl:
         cmd = {"hold": SetMode(HOLD), "disarm": Arm(False), "rtl": SetMode(RTL)}.get(action)
         if cmd is None:
             return
-        for vs in self.vehicles.values():
-            if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING):
-                self.counters[f"command.on_complete_{action}"] += 1
-                log.info("vehicle %d: %s (%s)", vs.vehicle, action, reason)
-                self._command_own(vs, cmd, self.clock())
+        held = [vs for vs in self.vehicles.values()
+                if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING)]
+        why = f"on_complete {action}: {reason}"
+        if held:   # one transaction for them all, before any is sent
+            self.journal.append_many([("control", vs.vehicle, self._own_fact(vs, cmd, why)) for vs in held])
+        for vs in held:
+            self.counters[f"command.on_complete_{action}"] += 1
+            log.info("vehicle %d: %s (%s)", vs.vehicle, action, reason)
+            self._command_own(vs, cmd, self.clock(), why=None)
         self.out.commands_sent()
 
-    def _command_own(self, vs: VehicleState, cmd: SetMode | Arm, now: float) -> None:
+    def _link_fact(self, vs: VehicleState, link: str, reason: str, **extra: Any) -> dict[str, Any]:
+        """The ``control`` journal event of a link fact of ``vs`` (``link``: ready, own-change,
+        rebooted) that a restart needs (:meth:`Recovery._restore_link`); noted as the last
+        one journaled."""
+        vs.journaled_link = link
+        return {"vehicle": vs.vehicle, "control": vs.control, "link": link, "reason": reason, **extra}
+
+    def _own_fact(self, vs: VehicleState, cmd: SetMode | Arm, reason: str) -> dict[str, Any]:
+        """The journal event of a mode change or disarm of the service's own, sent to ``vs``."""
+        return self._link_fact(vs, "own-change", reason, mode=cmd.mode if isinstance(cmd, SetMode) else None,
+                               armed=cmd.arm if isinstance(cmd, Arm) else None)
+
+    def _command_own(self, vs: VehicleState, cmd: SetMode | Arm, now: float, why: str | None = "") -> None:
         """Send ``vs`` a mode change or a disarm of the service's own (HOLD, RTL, disarm) and
         expect it: the heartbeat that shows it is no operator's, and a heartbeat from before
         it does not make the vehicle ready (:meth:`_configure`); a resumed mission
-        configures the vehicle again."""
+        configures the vehicle again. Journaled first with the reason ``why`` (None: the
+        caller has journaled it), so that a restart expects it too."""
+        if why is not None:
+            self.journal.append("control", self._own_fact(vs, cmd, why), vehicle=vs.vehicle)
         vs.own_change = (cmd.mode, None, now) if isinstance(cmd, SetMode) else (None, cmd.arm, now)
         self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd))
         vs.link = Link.CONFIGURING
@@ -793,7 +849,7 @@ class VehicleControl:
         self.counters["vehicle.held_no_bearings"] += 1
         self.reject("mission", f"vehicle {vs.vehicle}: no bearings ({n} moves without a new bearing of its "
                                "own): held (HOLD) until one comes")
-        self._command_own(vs, SetMode(HOLD), now)
+        self._command_own(vs, SetMode(HOLD), now, why=f"no bearings: held after {n} moves without one")
         self.out.commands_sent()
 
     def _count_blind_afresh(self, vs: VehicleState, why: str) -> None:

@@ -30,9 +30,10 @@ MANUAL = 0
 
 class Rovers:
     """A ServiceCore for vehicles 1 and 2 driven by hand (heartbeat GUIDED armed, telemetry
-    at each target, a bearing of the source at (0, 1)), on a clock the test moves."""
+    at each target, a bearing of the source at (0, 1)), on a clock the test moves; a second
+    one on the same ``tmp_path`` is the service restarted on the same journal."""
 
-    def __init__(self, tmp_path, vehicles=(1, 2), **cfg) -> None:
+    def __init__(self, tmp_path, vehicles=(1, 2), heard: bool = True, **cfg) -> None:
         self.config = ServiceConfig(vehicles=vehicles, journal=str(tmp_path / "j.db"), max_steps=0, candidates=36,
                                     refine=False, **cfg)
         self.journal = Journal(self.config.journal)
@@ -42,7 +43,7 @@ class Rovers:
         self.mav = {v: mavlink2.MAVLink(None, v, 1) for v in vehicles}
         self.t_ms = {v: 60_000 for v in vehicles}   # up for a minute, as vehicles are
         self.pos = {v: (0.1 * v, 0.0) for v in vehicles}
-        for v in vehicles:
+        for v in vehicles if heard else ():   # (heard=False: the test sends the first heartbeat)
             self.heartbeat(v)
 
     def heartbeat(self, v: int, mode: int = GUIDED, armed: bool = True) -> None:

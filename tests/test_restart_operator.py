@@ -1,0 +1,262 @@
+"""The ground station wins across restarts of the service, in process over a real journal:
+a vehicle the journal says the service had (GUIDED and armed, or then its own HOLD) and
+that its first heartbeat after the restart shows otherwise is its operator's, as after a
+lost link; a vehicle armed in a pilot's mode when first heard is its operator's; a reboot
+is journaled and a restart keeps the vehicle out; ``resume`` with a vehicle hands back that
+vehicle alone. The same over the SITL rover, Zenoh and UDP: tests/test_restart_operator_sitl.py."""
+
+from __future__ import annotations
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL
+from robustloc.errors import ConfigError
+from robustloc.service.journal import Journal
+from robustloc.service.vehicles import REBOOT_CONFIRM
+from test_faults_reboot import Rovers
+
+
+def _driven(tmp_path, vehicles=(1,), steps: int = 4, **cfg) -> Rovers:
+    """A service that made ``steps`` steps with each vehicle, GUIDED and armed by it."""
+    rig = Rovers(tmp_path, vehicles=vehicles, **cfg)
+    for _ in range(steps):
+        for v in vehicles:
+            rig.step(v)
+    return rig
+
+
+def _restart(rig: Rovers, tmp_path, **cfg) -> Rovers:
+    """The service gone (its journal closed), then started again on the same journal; the
+    vehicles' clocks went on 30 s meanwhile. No heartbeat yet."""
+    rig.journal.close()
+    again = Rovers(tmp_path, vehicles=tuple(rig.core.vehicles), heard=False, **cfg)
+    for v in again.core.vehicles:
+        again.t_ms[v], again.pos[v] = rig.t_ms[v] + 30_000, rig.pos[v]
+    return again
+
+
+def _heard(rig: Rovers, v: int, mode: int, armed: bool, seconds: float = 5.0) -> None:
+    """The vehicle's heartbeat and telemetry in order, for ``seconds`` s of the service's clock."""
+    for _ in range(int(seconds / 0.5)):
+        rig.heartbeat(v, mode, armed)
+        rig.t_ms[v] += 500
+        rig.position(v)
+        rig.now += 0.5
+        rig.core.tick(rig.now)
+
+
+def _modes_sent(rig: Rovers, v: int) -> list[tuple[int, float]]:
+    return [(m.command, m.param1 if m.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM else m.param2)
+            for vv, m in rig.out.sent if vv == v and m.get_type() == "COMMAND_LONG"
+            and m.command in (mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM)]
+
+
+SET_GUIDED = (mavlink2.MAV_CMD_DO_SET_MODE, GUIDED)
+
+
+@pytest.mark.parametrize("mode,armed,stopped_by", [
+    (mode, armed, by) for by in ("kill", "term") for mode, armed in ((MANUAL, False), (HOLD, True), (GUIDED, False),
+                                                                     (MANUAL, True))
+    if (mode, armed, by) != (HOLD, True, "term")])   # (that one is the service's own HOLD: the next test)
+def test_a_change_made_while_the_service_was_down_is_the_operators(tmp_path, mode, armed, stopped_by):
+    rig = _driven(tmp_path)
+    if stopped_by == "term":   # SIGTERM: its own HOLD (on_complete) sent and journaled first
+        rig.core.shutdown()
+        assert _modes_sent(rig, 1)[-1] == (mavlink2.MAV_CMD_DO_SET_MODE, HOLD)
+    again = _restart(rig, tmp_path)
+    try:
+        _heard(again, 1, mode, armed)
+        vs = again.core.vehicles[1]
+        assert vs.control == "paused-by-operator", (vs.link, vs.control)
+        assert f"(mode {mode}, armed {armed})" in vs.control_reason and "while the service was down" in \
+            vs.control_reason, vs.control_reason
+        assert again.out.sent == []   # no mode, no arm, no target, no request
+        health = again.core.health(worker_alive=True)
+        assert health["vehicles_paused_by_operator"] == [1]
+        assert again.core.mission_status()["paused_by_operator"] == {1: vs.control_reason}
+        # the explicit resume hands it back
+        assert again.core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
+        want = SET_GUIDED if mode != GUIDED else (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert _modes_sent(again, 1) == [want]
+    finally:
+        again.journal.close()
+
+
+@pytest.mark.parametrize("stopped_by", ["kill", "term"])
+def test_what_the_service_left_the_vehicle_in_is_taken_back_after_a_restart(tmp_path, stopped_by):
+    """Still GUIDED and armed after a kill, or in the service's own HOLD after a SIGTERM: the
+    restarted service drives it again, no operator."""
+    rig = _driven(tmp_path)
+    if stopped_by == "term":
+        rig.core.shutdown()
+    again = _restart(rig, tmp_path)
+    try:
+        mode = HOLD if stopped_by == "term" else GUIDED
+        _heard(again, 1, mode, True, seconds=1.0)
+        vs = again.core.vehicles[1]
+        assert vs.control == "service", vs.control_reason
+        assert set(_modes_sent(again, 1)) == ({SET_GUIDED} if stopped_by == "term" else set())   # (retried)
+        _heard(again, 1, GUIDED, True, seconds=1.0)
+        assert vs.link == "ready" and vs.control == "service"
+    finally:
+        again.journal.close()
+
+
+@pytest.mark.parametrize("mode,armed,auto,resumed", [
+    (HOLD, True, True, True),      # its GCS failsafe, and the setting lets the service take it back
+    (HOLD, True, False, False),    # the same without the setting: its operator's
+    (MANUAL, True, True, False),   # a pilot's mode is no failsafe's, whatever the setting
+    (HOLD, False, True, False),    # nor is a disarm
+])
+def test_the_vehicles_own_failsafe_across_a_restart_follows_auto_resume(tmp_path, mode, armed, auto, resumed):
+    cfg = {"auto_resume_after_own_failsafe": auto}
+    rig = _driven(tmp_path, **cfg)
+    again = _restart(rig, tmp_path, **cfg)
+    try:
+        _heard(again, 1, mode, armed, seconds=1.0)
+        vs = again.core.vehicles[1]
+        assert (vs.control == "service") == resumed, vs.control_reason
+        assert set(_modes_sent(again, 1)) == ({SET_GUIDED} if resumed else set())
+    finally:
+        again.journal.close()
+
+
+@pytest.mark.parametrize("auto", [True, False])
+def test_a_pilots_change_after_a_lost_link_is_the_operators_whatever_auto_resume(tmp_path, auto):
+    """The same rule live (one home): MANUAL seen when the heartbeat comes back."""
+    rig = _driven(tmp_path, auto_resume_after_own_failsafe=auto)
+    try:
+        rig.now += 10.0
+        rig.core.tick(rig.now)
+        assert rig.core.vehicles[1].link == "lost"
+        n = len(rig.out.sent)
+        _heard(rig, 1, MANUAL, True, seconds=2.0)
+        vs = rig.core.vehicles[1]
+        assert vs.control == "paused-by-operator" and "while its link was lost" in vs.control_reason
+        assert rig.out.sent[n:] == []
+    finally:
+        rig.journal.close()
+
+
+@pytest.mark.parametrize("mode,armed,taken", [(MANUAL, True, False), (HOLD, True, False), (MANUAL, False, True),
+                                              (HOLD, False, True), (GUIDED, True, True)])
+def test_a_vehicle_armed_in_a_pilots_mode_when_first_heard_is_its_operators(tmp_path, mode, armed, taken):
+    rig = Rovers(tmp_path, vehicles=(1,), heard=False)
+    try:
+        _heard(rig, 1, mode, armed, seconds=3.0)
+        vs = rig.core.vehicles[1]
+        assert rig.core.mission == "running"   # autostart
+        if taken:
+            assert vs.control == "service"
+            assert _modes_sent(rig, 1)[:1] == ([] if mode == GUIDED else [SET_GUIDED])
+            return
+        assert vs.control == "paused-by-operator"
+        assert vs.control_reason == f"armed in mode {mode} when first heard: armed by someone else, not by the service"
+        assert rig.out.sent == []
+        assert rig.core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
+        assert _modes_sent(rig, 1) == [SET_GUIDED]
+    finally:
+        rig.journal.close()
+
+
+def _reboot(rig: Rovers, v: int, others=()) -> None:
+    """``v`` reboots: MANUAL, disarmed, its clock from 0, until the service takes it out."""
+    rig.t_ms[v] = 0
+    while rig.core.vehicles[v].link != "rebooted":
+        assert rig.t_ms[v] < 10_000, "the reboot was not seen"
+        rig.heartbeat(v, MANUAL, armed=False)
+        for o in others:
+            rig.heartbeat(o)
+        rig.t_ms[v] += 250
+        rig.position(v)
+        rig.now += 0.25
+        rig.core.tick(rig.now)
+    assert rig.t_ms[v] / 1000 >= REBOOT_CONFIRM
+
+
+def test_a_reboot_is_journaled_and_a_restart_keeps_the_vehicle_out(tmp_path):
+    rig = _driven(tmp_path)
+    _reboot(rig, 1)
+    assert rig.core.mission == "stopped"
+    with_stop = [(e.kind, e.payload) for e in rig.journal.events(("control", "mission"))][-2:]
+    assert [k for k, _p in with_stop] == ["control", "mission"] and with_stop[0][1]["link"] == "rebooted"
+    rig.journal.close()
+    # one transaction: the two rows share the writer's commit
+    with Journal(rig.config.journal) as j:
+        walls = [e.wall for e in j.events(("control", "mission"))][-2:]
+    assert walls[0] == walls[1]
+    rig.journal = Journal(rig.config.journal)
+    again = _restart(rig, tmp_path)
+    again.t_ms[1] = 90_000   # its new clock is now past the old one (60 s)
+    try:
+        assert again.t_ms[1] / 1000 > again.core.vehicles[1].newest_time
+        _heard(again, 1, MANUAL, False)
+        vs = again.core.vehicles[1]
+        assert vs.link == "rebooted" and vs.phase == "out" and again.out.sent == []
+        health = again.core.health(worker_alive=True)
+        assert health["status"] == "degraded" and health["vehicles_rebooted"] == [1]
+        assert "vehicle 1: rebooted, out of the mission" in health["reasons"]
+        for command in (b'{"command": "start"}', b'{"command": "resume"}', b'{"command": "resume", "vehicle": 1}'):
+            reply = again.core.request("mission", command)
+            assert reply["ok"] is False and "rebooted" in reply["error"], reply
+        n_poses = len(vs.pose_times)
+        _heard(again, 1, GUIDED, True)   # even armed in GUIDED by someone: no new pose, no command
+        assert len(vs.pose_times) == n_poses and again.out.sent == [] and again.core.mission == "stopped"
+    finally:
+        again.journal.close()
+
+
+def test_in_a_fleet_the_rebooted_vehicle_stays_out_after_a_restart_and_the_other_goes_on(tmp_path):
+    rig = _driven(tmp_path, vehicles=(1, 2))
+    _reboot(rig, 2, others=(1,))
+    assert rig.core.mission == "running"
+    again = _restart(rig, tmp_path)
+    again.t_ms[2] = 90_000   # its new clock is now past the old one (60 s)
+    try:
+        for _ in range(4):
+            again.heartbeat(1)
+            _heard(again, 2, MANUAL, False, seconds=0.5)
+        assert again.core.vehicles[2].link == "rebooted"
+        reply = again.core.request("mission", b'{"command": "resume", "vehicle": 2}')
+        assert reply["ok"] is False and "vehicle 2: it rebooted" in reply["error"], reply
+        steps = again.core.vehicles[1].steps
+        for _ in range(3):
+            again.step(1)
+        assert again.core.vehicles[1].steps == steps + 3
+        assert [m for v, m in again.out.sent if v == 2] == []
+    finally:
+        again.journal.close()
+
+
+def test_resume_with_a_vehicle_hands_back_that_vehicle_alone(tmp_path):
+    rig = _driven(tmp_path, vehicles=(1, 2), steps=2)
+    core = rig.core
+    try:
+        for command, state in ((b'{"command": "stop"}', "stopped"), (b'{"command": "pause"}', "paused")):
+            assert core.request("mission", b'{"command": "start"}')["ok"]
+            assert core.request("mission", command)["ok"]
+            n = len(rig.out.sent)
+            reply = core.request("mission", b'{"command": "resume", "vehicle": 2}')
+            assert reply == {"ok": False, "error": f'cannot resume vehicle 2: the mission is {state}; send '
+                                                   '{"command": "resume"} (or "start") for the mission first, '
+                                                   'then this vehicle'}
+            assert core.mission == state and rig.out.sent[n:] == []
+        assert core.request("mission", b'{"command": "resume"}')["ok"]
+        for v in (1, 2):
+            rig.heartbeat(v, MANUAL, armed=True)   # both taken by their operators
+        assert [core.vehicles[v].control for v in (1, 2)] == ["paused-by-operator"] * 2
+        n = len(rig.out.sent)
+        reply = core.request("mission", b'{"command": "resume", "vehicle": 2}')
+        assert reply["ok"] and reply["mission"]["paused_by_operator"] == {1: core.vehicles[1].control_reason}
+        assert [core.vehicles[v].control for v in (1, 2)] == ["paused-by-operator", "service"]
+        for _ in range(4):   # (the stop's own HOLD, never shown, is waited for heartbeat_timeout s first)
+            rig.now += 1.5
+            for v in (1, 2):
+                rig.heartbeat(v, MANUAL, armed=True)
+            core.tick(rig.now)
+        assert {v for v, _m in rig.out.sent[n:]} == {2} and SET_GUIDED in _modes_sent(rig, 2)
+        with pytest.raises(ConfigError, match="unknown vehicle 3"):
+            core.mission_command("resume", 3)
+    finally:
+        rig.journal.close()
