@@ -891,6 +891,7 @@ class VehicleControl:
         if vs.control == Control.OPERATOR:
             return
         vs.control, vs.control_reason = Control.OPERATOR, reason
+        vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
         self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": reason},
                             vehicle=vs.vehicle)

@@ -96,8 +96,11 @@ def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, ope
         pair.b.close()
         pair.a.close()
     with Journal(config.journal) as j:
-        control = [e.payload["control"] for e in j.events(("control",))]
-    assert control == ["paused-by-operator", "service"]
+        events = [e.payload for e in j.events(("control",))]
+    # the hand-overs; beside them the link facts a restart needs: ready, ready again after the
+    # resume, and the on_complete HOLD at the service's stop
+    assert [p["control"] for p in events if "link" not in p] == ["paused-by-operator", "service"]
+    assert [p["link"] for p in events if "link" in p] == ["ready", "ready", "own-change"]
 
 
 @pytest.mark.slow
