@@ -23,8 +23,14 @@ failsafe of a ready vehicle that the service did not command puts that vehicle i
 ``paused-by-operator`` at once: journaled, counted, shown on ``service/mission`` and
 ``service/health``; from then on the service sends it nothing (no mode, no arm, no
 target) until ``{"command": "resume", "vehicle": N}``. The one configured exception,
-``auto_resume_after_own_failsafe``, applies only to a vehicle whose heartbeat the service
-had lost: the failsafe was then most likely the service's own link's. A mode or arming
+``auto_resume_after_own_failsafe``, applies only to a failsafe's mode (FAILSAFE_MODES, still
+armed) seen when the service's link to the vehicle comes back (its heartbeat was lost, or
+the service restarted): the failsafe was then most likely the service's own link's. Across
+a restart the same rule holds: what the service left each vehicle in (ready, its own
+change, a reboot) is journaled as a ``control`` event with a ``link`` field, and the first
+heartbeat after the restart is judged against it (:attr:`VehicleState.left_as`). A vehicle
+armed in another mode than GUIDED when first heard, with no such journaled state, is its
+operator's too. A mode or arming
 change the service commanded itself (HOLD at a stop, a hold for want of bearings) is
 expected until a heartbeat shows it (:attr:`VehicleState.own_change`): it is never taken
 for an operator's, and until it shows, a heartbeat from before it does not make the
