@@ -87,12 +87,23 @@ def query(session: zenoh.Session, key: str, payload: dict | None, timeout: float
         for reply in session.get(key, payload=body, timeout=max(left, 0.1)):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
-            if reply.err is not None:   # the service's refusal ({"ok": false, "error": ...}): it is met
-                return reply.err.payload.to_bytes()
+            if reply.err is not None and _is_refusal(reply.err.payload.to_bytes()):
+                return reply.err.payload.to_bytes()   # the service's refusal ({"ok": false, "error": ...})
+            # any other error reply (Zenoh's own "Timeout": the queryable did not answer in time)
+            # is no answer: retried until the deadline
         if time.monotonic() >= deadline:
             raise TransportError(f"no reply on {key} within {timeout:g} s: is the service running (or has it "
                                  f"published one yet), and does this session reach it? zenoh {where}")
         time.sleep(RETRY)
+
+
+def _is_refusal(raw: bytes) -> bool:
+    """True for the service's error reply, a JSON object with ``"ok": false``."""
+    try:
+        reply = json.loads(raw)
+    except ValueError:
+        return False
+    return isinstance(reply, dict) and reply.get("ok") is False
 
 
 def _answer(raw: bytes, what: str) -> dict[str, Any]:
@@ -129,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
                 # no estimate: is it the service that is missing, or only its first estimate?
                 try:
                     health = json.loads(query(session, keys.service_queryable(prefix, "health"), None,
-                                              args.timeout, where))
+                                              min(args.timeout, 5.0), where))
                 except TransportError:
                     raise none from None
                 raise TransportError(f"the service is running but has published no estimate on "

@@ -39,7 +39,7 @@ from robustloc.service.history import spill_beside
 from robustloc.service.intake import BearingIntake
 from robustloc.service.journal import Journal
 from robustloc.service.recovery import Recovery, apply_event, estimator_config, journaled_plan
-from robustloc.service.vehicles import ATTITUDE_GRACE, Control, Link, M, Mission, Phase, VehicleControl, VehicleState
+from robustloc.service.vehicles import ATTITUDE_WALL_GRACE, Control, Link, M, Mission, Phase, VehicleControl, VehicleState
 
 log = logging.getLogger(__name__)
 
@@ -476,7 +476,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             if vs.link == Link.CONFIGURING:
                 self._configure(vs, now)
             if not vs.registered and vs.first_position is not None and vs.link != Link.REBOOTED and \
-                    now - vs.first_position_wall >= ATTITUDE_GRACE:
+                    not self.input_behind and now - vs.first_position_wall >= ATTITUDE_WALL_GRACE:
                 self._register_without_heading(vs, now)
             self._release_held(vs, now)
             if vs.link != Link.READY or self.mission != Mission.RUNNING or self.input_behind:

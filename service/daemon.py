@@ -78,7 +78,7 @@ BEARING_CHANNEL = 4096
 ENQUEUE_POLL = 0.1       # s between a waiting callback's checks that the worker still drains (else it drops)
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 #: s a liveliness get waits for another service's token on the prefix before the start goes on
-RIVAL_PROBE = 1.0
+RIVAL_PROBE = 3.0
 #: s a request queued for the worker (a write, a mission status) waits before it is answered
 #: with an error instead (the worker stuck: a stalled journal write); the client waits 10 s
 QUERY_TIMEOUT = 5.0
@@ -408,11 +408,17 @@ class Service:
             return sorted(self._others)
 
     def _start_files(self) -> list[Path]:
-        """What start() may create: the journal, its SQLite sidecars and lock, the tlog folder."""
+        """What start() may create: the journal, its SQLite sidecars and lock, the tlog files,
+        and the folders made for them (the tlog folder, the journal's, their parents)."""
         j = str(self.config.journal)
-        return [Path(j + suffix) for suffix in ("", "-wal", "-shm", ".lock")] + (
-            [] if self.tlog_dir is None else [self.tlog_dir / f"vehicle-{v}.tlog" for v in self.config.vehicles]
-            + [self.tlog_dir])
+        files = [Path(j + suffix) for suffix in ("", "-wal", "-shm", ".lock")]
+        folders = [Path(j).parent]
+        if self.tlog_dir is not None:
+            files += [self.tlog_dir / f"vehicle-{v}.tlog" for v in self.config.vehicles]
+            folders.append(self.tlog_dir)
+        # the folders and the parents made for them, deepest first (removed only if empty)
+        made = sorted({q for f in folders for q in (f, *f.parents)}, key=lambda q: len(q.parts), reverse=True)
+        return files + made
 
     def _refuse_other_service(self) -> None:
         """ConfigError if another service's liveliness token is on this prefix: one service

@@ -98,6 +98,10 @@ MAX_OTHER_SYSTEMS = 8
 #: s of the vehicle's clock a first position waits for an ATTITUDE (the start pose's heading)
 #: before the vehicle is registered at heading 0 (counted: ``vehicle.no_attitude``)
 ATTITUDE_GRACE = 2.0
+#: s of the service's clock it waits when the vehicle's telemetry stops after its first
+#: position (a vehicle waiting for a target); longer than ATTITUDE_GRACE, so that input held
+#: up on the way (a stalled link, then a burst) is not taken for a missing ATTITUDE
+ATTITUDE_WALL_GRACE = 10.0
 #: two vehicles' EKF origins further apart than this (m) put their local frames apart
 ORIGINS_AGREE_M = 0.05
 #: a guided target the vehicle reports is one the service sent when within this (m) of it,
@@ -602,6 +606,11 @@ class VehicleControl:
                                             "not by the service")
             if not back and self.mission == Mission.IDLE and self.config.autostart:
                 self._set_mission(Mission.RUNNING, f"autostart: vehicle {vehicle} heard")
+        if before is not None and not before[1] and vs.armed and \
+                vs.mode not in (GUIDED, autopilot.Mode.INITIALISING) and vs.control == Control.SERVICE:
+            # armed in a pilot's mode: the service arms only in GUIDED (_configure), so someone
+            # else armed it to drive, whether or not a mission runs (as when first heard armed)
+            self._operator_takeover(vs, f"armed in mode {vs.mode} without a command of the service")
         if (uncommanded or (vs.link == Link.READY and not guided)) and self._commanding(vs):
             # the service did not command this: a pilot, a ground station, a failsafe, a reboot.
             # Seen just after the link came back, or on the service's restart (heartbeats of
@@ -655,8 +664,9 @@ class VehicleControl:
         if not vs.registered:
             # the start pose is the first position and the vehicle's heading: a body-frame
             # bearing at it is turned by the heading, so it waits for the vehicle's ATTITUDE
-            # (LOCAL_POSITION_NED often comes first), at most ATTITUDE_GRACE s of its clock (or of
-            # the service's: ServiceCore.tick); a world-frame bearing does not (BearingIntake._admit)
+            # (LOCAL_POSITION_NED often comes first), at most ATTITUDE_GRACE s of its clock (or
+            # ATTITUDE_WALL_GRACE s of the service's: ServiceCore.tick); a world-frame bearing does
+            # not wait (BearingIntake._admit)
             if vs.first_position is None:
                 vs.first_position, vs.first_position_wall = (t, x, y), now
             if vs.attitude_seen or any(b.frame == "world" for b in vs.early):
@@ -676,11 +686,12 @@ class VehicleControl:
         self._release_held(vs, now)
 
     def _register_without_heading(self, vs: VehicleState, now: float) -> None:
-        """No ATTITUDE ATTITUDE_GRACE s after the first position (of the vehicle's clock, or of
-        the service's when its telemetry stopped): the start pose at heading 0, counted."""
+        """No ATTITUDE ATTITUDE_GRACE s of the vehicle's clock after its first position (or
+        ATTITUDE_WALL_GRACE s of the service's when its telemetry stopped): the start pose at
+        heading 0, counted."""
         self.counters["vehicle.no_attitude"] += 1
-        log.warning("vehicle %d: no ATTITUDE %.0f s after its first position: its start heading is taken as 0 "
-                    "(a body-frame bearing at the start pose is turned by it)", vs.vehicle, ATTITUDE_GRACE)
+        log.warning("vehicle %d: no ATTITUDE after its first position: its start heading is taken as 0 "
+                    "(a body-frame bearing at the start pose is turned by it)", vs.vehicle)
         self._register_and_release(vs, now)
 
     def _register_and_release(self, vs: VehicleState, now: float) -> None:

@@ -102,3 +102,23 @@ def test_watch_with_nothing_to_watch_says_so_or_gives_up(capsys, monkeypatch):
         stop.cancel()
     out, err = capsys.readouterr()
     assert out == "" and err.count("\n") == 1 and "within 0.3 s" in err and "still waiting" in err, err
+
+
+def test_a_queryable_that_never_answers_is_one_line_not_a_traceback(capsys):
+    """Zenoh answers a get whose queryable stays silent with an error reply of its own
+    (payload ``Timeout``, not the service's JSON refusal): no reply, one line, exit 1."""
+    from conftest import open_zenoh_pair
+
+    pair = open_zenoh_pair()
+    held = []
+    try:
+        q = pair.a.declare_queryable("robustloc/service/config", held.append)   # takes the query, never replies
+        assert main(["client", "--zenoh-connect", pair.endpoint, "--timeout", "1.5", "config", "get"]) == 1
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "no reply on robustloc/service/config" in err, err
+        assert held, "the queryable was never reached"
+        q.undeclare()
+    finally:
+        held.clear()
+        pair.b.close()
+        pair.a.close()

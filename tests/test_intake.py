@@ -354,7 +354,7 @@ def test_a_world_frame_bearing_needs_no_heading_and_a_vehicle_without_attitude_s
 def test_a_vehicle_that_sends_one_position_and_nothing_else_is_registered_after_the_grace(tmp_path):
     """No ATTITUDE, no bearing, no more telemetry (a vehicle waiting for its first target):
     the service's own clock ends the wait for the heading."""
-    from robustloc.service.vehicles import ATTITUDE_GRACE
+    from robustloc.service.vehicles import ATTITUDE_WALL_GRACE
 
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
     journal = Journal(config.journal)
@@ -363,9 +363,9 @@ def test_a_vehicle_that_sends_one_position_and_nothing_else_is_registered_after_
     mav = _mav(1)
     try:
         core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(1000, 0.0, 0.0, 0, 0, 0, 0)), now[0])
-        core.tick(now[0] + ATTITUDE_GRACE / 2)
+        core.tick(now[0] + ATTITUDE_WALL_GRACE / 2)     # a stall on the way, say: it waits
         assert not core.vehicles[1].registered
-        core.tick(now[0] + ATTITUDE_GRACE)
+        core.tick(now[0] + ATTITUDE_WALL_GRACE)
         assert core.vehicles[1].registered and core.counters["vehicle.no_attitude"] == 1
     finally:
         journal.close()

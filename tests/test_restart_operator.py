@@ -160,6 +160,28 @@ def test_a_vehicle_armed_in_a_pilots_mode_when_first_heard_is_its_operators(tmp_
         rig.journal.close()
 
 
+@pytest.mark.parametrize("autostart", [True, False])
+def test_a_vehicle_a_pilot_arms_in_a_pilots_mode_after_it_was_first_heard_is_its_operators(tmp_path, autostart):
+    """First heard disarmed in MANUAL (the service would configure it), then armed by a pilot
+    in MANUAL: the service never arms outside GUIDED, so the vehicle is its operator's, with
+    or without a mission running; no GUIDED goes to it afterwards."""
+    rig = Rovers(tmp_path, vehicles=(1,), heard=False, autostart=autostart)
+    try:
+        _heard(rig, 1, MANUAL, False, seconds=1.0)
+        vs = rig.core.vehicles[1]
+        assert vs.control == "service"
+        _heard(rig, 1, MANUAL, True, seconds=1.0)
+        assert vs.control == "paused-by-operator"
+        assert vs.control_reason == f"armed in mode {MANUAL} without a command of the service"
+        n = len(_modes_sent(rig, 1))
+        if not autostart:
+            assert rig.core.request("mission", b'{"command": "start"}')["ok"]
+        _heard(rig, 1, MANUAL, True, seconds=3.0)
+        assert len(_modes_sent(rig, 1)) == n       # nothing more to a vehicle a pilot drives
+    finally:
+        rig.journal.close()
+
+
 def _reboot(rig: Rovers, v: int, others=()) -> None:
     """``v`` reboots: MANUAL, disarmed, its clock from 0, until the service takes it out."""
     rig.t_ms[v] = 0

@@ -227,6 +227,10 @@ def test_a_restart_refused_for_its_vehicle_set_leaves_no_lock(tmp_path):
         with pytest.raises(ConfigError, match="holds the mission of vehicles"):
             Service(_config(tmp_path, "j.db"), session=pair.a).start()
         assert sorted(p.name for p in tmp_path.iterdir()) == before
+        # with a tlog folder whose parents it made: they go too
+        with pytest.raises(ConfigError, match="holds the mission of vehicles"):
+            Service(_config(tmp_path, "j.db"), session=pair.a, tlog_dir=tmp_path / "logs" / "today").start()
+        assert sorted(p.name for p in tmp_path.iterdir()) == before
     finally:
         pair.b.close()
         pair.a.close()
