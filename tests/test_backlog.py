@@ -209,9 +209,13 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
             flushes = [0.0]   # the service's own update times in this run (each stays shown until the next)
             beating.clear()   # the vehicle goes silent (its telemetry goes on: no heartbeat is no link)
 
+            stalls = [0.0]    # how long the worker had not looped, as seen at each poll (updates, and a
+            #                   loaded machine's scheduling: the worker is one of several busy threads)
+
             def lost() -> bool:
                 behind_while_silent.append(svc.behind_until() == math.inf)
                 flushes.append(1e-3 * svc.core.timings.get("flush_ms", 0.0))
+                stalls.append(time.monotonic() - svc._alive)
                 return c["vehicle.heartbeat_lost"] >= 1
 
             assert wait_until(lost, 4 * (timeout + grace) + 30), "never declared lost"
@@ -222,10 +226,10 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
             heard = svc._heard[1]
             # the bound holds whether the verdict came while still behind or just after a catch-up;
             # beyond it: the update in progress at the deadline and the one whose tick gives the
-            # verdict (their longest in this run, so a loaded machine widens the bound with them),
-            # and the ticks' and this poll's period
-            slack = 2.0 * max(flushes) + 0.5
-            assert timeout < declared - heard <= timeout + grace + slack, (declared - heard, max(flushes))
+            # verdict (their longest in this run, or the worker's longest stall between loops: a
+            # loaded machine widens the bound with them), and the ticks' and this poll's period
+            slack = 2.0 * max(max(flushes), max(stalls)) + 0.5
+            assert timeout < declared - heard <= timeout + grace + slack, (declared - heard, max(flushes), max(stalls))
             assert sum(behind_while_silent) > len(behind_while_silent) / 2, "the flood did not hold the service behind"
             assert svc.pushed_back > 0 and svc.dropped == 0
     finally:
