@@ -229,7 +229,7 @@ def test_the_world_origin_is_the_first_accepted_and_stays(tmp_path):
 def test_only_the_services_own_origin_request_acks_count_as_its_own(tmp_path):
     core, journal = _core(tmp_path, vehicles=(1,))
     try:
-        _send(core, 1, lambda m: m.heartbeat_encode(10, 3, 1 | 128, 4, 4))    # HOLD, armed
+        _send(core, 1, lambda m: m.heartbeat_encode(10, 3, 1, 4, 4))    # HOLD, disarmed (armed there it is an operator's)
         _send(core, 1, lambda m: m.local_position_ned_encode(1000, 0.0, 0.0, 0, 0, 0, 0))
         # a ground station's request acked before the service asked: an ack like any other
         _send(core, 1, lambda m: m.command_ack_encode(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_DENIED))
