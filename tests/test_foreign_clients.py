@@ -11,10 +11,9 @@ import threading
 import time
 
 import zenoh
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from conftest import free_port, open_zenoh_pair, query_json, wait_service_reachable, wait_until, zenoh_config
+from conftest import open_zenoh_pair, query_json, wait_service_reachable, wait_until, zenoh_config
 from robustloc.bridges import autopilot, keys
 from robustloc.bridges.autopilot import GUIDED, HOLD, GoTo, Mode
 from robustloc.bridges.geodesy import local_to_geodetic
@@ -25,6 +24,7 @@ from robustloc.service.core import DIAGNOSTICS_INTERVAL
 from robustloc.service.daemon import Service
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
+from test_operator_direct_link import station_beside_the_service
 
 STANDS = 3.0   # s an operator's choice must stand: three of the service's command retries
 
@@ -173,57 +173,43 @@ def test_a_vehicle_that_keeps_refusing_to_arm_makes_health_degraded_and_says_why
 
 
 def test_a_second_ground_stations_goto_pauses_the_vehicle_and_stands(tmp_path):
-    port = free_port("udp")
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
-                           arrival_timeout=1.0)
-    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=False,
-                                                         udp=(f"udpout:127.0.0.1:{port}",)), session=pair.b)
-    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250, source_component=190)
-    try:
-        with Service(config, session=pair.a) as svc, sitl:
-            assert gcs.wait_heartbeat(timeout=10)
-            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30), "the mission did not start"
-            c = svc.core.counters
-            # another station's refused command is its own business, not a refusal of the service's
-            refused = c["rejected.mavlink"]
-            gcs.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 0, 9999, 0, 0, 0, 0, 0)
-            assert wait_until(lambda: c["mavlink.ack_for_other"] >= 1, 5)
-            assert c["rejected.mavlink"] == refused and svc.core.vehicles[1].control == "service"
-            # the operator sends the rover half a metre north of where it is, in GUIDED (its "fly to here")
-            here = sitl.state().believed
-            goal = (here[0] + 0.5, here[1])
-            lat, lon = local_to_geodetic(goal[0], goal[1], sitl.rover.origin[0], sitl.rover.origin[1])
-            gcs.mav.command_int_send(1, 1, 0, M.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, 0,
-                                     int(round(lat * 1e7)), int(round(lon * 1e7)), 0)
-            ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5,
-                                 condition=f"COMMAND_ACK.command=={M.MAV_CMD_DO_REPOSITION} and "
-                                           "COMMAND_ACK.target_system==250")
-            assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
-            assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 5)
-            sent = c["command.target"], c["command.target_resent"]
-            assert "system 250" in svc.core.vehicles[1].control_reason
-            # a target of the service's may have crossed the operator's on the wire: the
-            # operator's next one stands
-            gcs.mav.command_int_send(1, 1, 0, M.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, 0,
-                                     int(round(lat * 1e7)), int(round(lon * 1e7)), 0)
-            # the rover gets where the operator sent it, with nothing from the service meanwhile
-            assert wait_until(lambda: abs(sitl.state().believed[0] - goal[0]) < 0.02
-                              and abs(sitl.state().believed[1] - goal[1]) < 0.02, 10), sitl.state()
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < STANDS:   # past the arrival timeout: no re-send, no re-plan
-                assert (c["command.target"], c["command.target_resent"]) == sent
-                time.sleep(0.05)
-            assert sitl.state().mode == GUIDED
-            reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"),
-                               {"command": "resume", "vehicle": 1})
-            assert reply["ok"]
-            steps = svc.core.vehicles[1].steps
-            assert wait_until(lambda: svc.core.vehicles[1].steps >= steps + 2, 20), "the mission did not go on"
-    finally:
-        gcs.close()
-        pair.b.close()
-        pair.a.close()
+    with station_beside_the_service(tmp_path, seed=3, station=250, max_steps=400) as (svc, sitl, gcs, pair):
+        c = svc.core.counters
+        # another station's refused command is its own business, not a refusal of the service's
+        refused = c["rejected.mavlink"]
+        gcs.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 0, 9999, 0, 0, 0, 0, 0)
+        assert wait_until(lambda: c["mavlink.ack_for_other"] >= 1, 5)
+        assert c["rejected.mavlink"] == refused and svc.core.vehicles[1].control == "service"
+        # the operator sends the rover half a metre north of where it is, in GUIDED (its "fly to here")
+        here = sitl.state().believed
+        goal = (here[0] + 0.5, here[1])
+        lat, lon = local_to_geodetic(goal[0], goal[1], sitl.rover.origin[0], sitl.rover.origin[1])
+        gcs.mav.command_int_send(1, 1, 0, M.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, 0,
+                                 int(round(lat * 1e7)), int(round(lon * 1e7)), 0)
+        ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5,
+                             condition=f"COMMAND_ACK.command=={M.MAV_CMD_DO_REPOSITION} and "
+                                       "COMMAND_ACK.target_system==250")
+        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+        assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 5)
+        sent = c["command.target"], c["command.target_resent"]
+        assert "system 250" in svc.core.vehicles[1].control_reason
+        # a target of the service's may have crossed the operator's on the wire: the
+        # operator's next one stands
+        gcs.mav.command_int_send(1, 1, 0, M.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, 0,
+                                 int(round(lat * 1e7)), int(round(lon * 1e7)), 0)
+        # the rover gets where the operator sent it, with nothing from the service meanwhile
+        assert wait_until(lambda: abs(sitl.state().believed[0] - goal[0]) < 0.02
+                          and abs(sitl.state().believed[1] - goal[1]) < 0.02, 10), sitl.state()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < STANDS:   # past the arrival timeout: no re-send, no re-plan
+            assert (c["command.target"], c["command.target_resent"]) == sent
+            time.sleep(0.05)
+        assert sitl.state().mode == GUIDED
+        reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"),
+                           {"command": "resume", "vehicle": 1})
+        assert reply["ok"]
+        steps = svc.core.vehicles[1].steps
+        assert wait_until(lambda: svc.core.vehicles[1].steps >= steps + 2, 20), "the mission did not go on"
 
 
 def test_odd_gets_and_misdirected_requests_get_an_error_and_change_nothing(tmp_path):

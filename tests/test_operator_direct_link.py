@@ -29,17 +29,17 @@ STANDS = 3.0   # s the operator's choice must stand: past the arrival timeout an
 
 
 @contextlib.contextmanager
-def station_beside_the_service(tmp_path, **config):
-    """The service driving a SITL rover over Zenoh, and a ground station (system 255) on the
-    rover's own UDP link, which the service does not hear; yields (service, sitl, station)
-    once the mission has made three steps."""
+def station_beside_the_service(tmp_path, seed: int = 7, station: int = 255, **config):
+    """The service driving a SITL rover (seeded ``seed``) over Zenoh, and a ground station
+    (system ``station``) on the rover's own UDP link, which the service does not hear;
+    yields (service, sitl, station, zenoh pair) once the mission has made three steps."""
     port = free_port("udp")
     pair = open_zenoh_pair()
-    cfg = ServiceConfig(vehicles=(1,), max_steps=0, candidates=36, journal=str(tmp_path / "j.db"),
-                        arrival_timeout=1.0, **config)
-    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=7, lockstep=False,
+    cfg = ServiceConfig(**{"vehicles": (1,), "max_steps": 0, "candidates": 36, "journal": str(tmp_path / "j.db"),
+                           "arrival_timeout": 1.0, **config})
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=seed, lockstep=False,
                                                          udp=(f"udpout:127.0.0.1:{port}",)), session=pair.b)
-    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=station, source_component=190)
     try:
         with Service(cfg, session=pair.a) as svc, sitl:
             assert gcs.wait_heartbeat(timeout=10)
