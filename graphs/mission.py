@@ -108,12 +108,21 @@ class MissionModel:
     def with_(self, **changes) -> "MissionModel":
         return replace(self, **changes)
 
+    @property
+    def beyond_heading_limit(self) -> bool:
+        """Its heading bound is past MAX_HEADING_BOUND_DEG (only a journal read for a replay
+        or an export holds one: :meth:`from_mapping` with ``heading_limit=False``)."""
+        return self.heading_bound_deg > MAX_HEADING_BOUND_DEG
+
     @classmethod
-    def from_mapping(cls, data: dict[str, Any], name: str, *, where: str = "", ignore: tuple[str, ...] = ()
-                     ) -> "MissionModel":
+    def from_mapping(cls, data: dict[str, Any], name: str, *, where: str = "", ignore: tuple[str, ...] = (),
+                     heading_limit: bool = True) -> "MissionModel":
         """A mission (named ``name`` unless ``data`` names it) from a scenario file's keys;
         keys in ``ignore`` (another layer's, such as the truth) are skipped, any other
-        unknown key is a ConfigError that starts with ``where``."""
+        unknown key is a ConfigError that starts with ``where``. ``heading_limit=False``
+        (reading what a journal recorded, never to run it): a finite heading bound past
+        MAX_HEADING_BOUND_DEG is kept as it is (every other check holds); the estimates of
+        a graph built with it are biased and overconfident (docs/estimator.md)."""
         known = {f.name for f in fields(MissionModel)}
         unknown = sorted(set(data) - known - set(ignore))
         where = where or f"mission {name!r}"
@@ -123,10 +132,18 @@ class MissionModel:
         values.setdefault("name", name)
         if not isinstance(values["name"], str):
             raise ConfigError(f"{where}: name must be a string, got {values['name']!r}")
+        wide = values.get("heading_bound_deg")
+        keep_wide = (not heading_limit and isinstance(wide, (int, float)) and not isinstance(wide, bool)
+                     and math.isfinite(wide) and wide > MAX_HEADING_BOUND_DEG)
+        if keep_wide:
+            values["heading_bound_deg"] = MAX_HEADING_BOUND_DEG   # the rest checked as for any mission
         try:
-            return MissionModel(**values)
+            model = MissionModel(**values)
         except TypeError as exc:
             raise ConfigError(f"{where}: {exc}") from exc
+        if keep_wide:
+            object.__setattr__(model, "heading_bound_deg", float(wide))
+        return model
 
 
 #: mission presets; sim.scenarios adds the truth of each

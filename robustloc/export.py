@@ -23,7 +23,7 @@ from robustloc.bridges.messages import SCHEMA_VERSION
 from robustloc.errors import ConfigError
 from robustloc.bridges import messages as m
 from robustloc.schemas import DIALECT, message_schema
-from robustloc.service.cli import warn_overrides
+from robustloc.service.cli import warn_replayed
 from robustloc.service.core import estimate_message
 from robustloc.service.export import (
     estimate_rows,
@@ -64,7 +64,7 @@ def register(sub: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     replayed = replay_journal(args.journal, args.config)
-    warn_overrides(replayed, args.config, args.journal, "export")
+    warn_replayed(replayed, args.config, args.journal, "export")
     events, timed = replayed.events, replayed.timed
     refuse_existing(tum_paths(args.out, tum_trajectories(timed)).values() if args.format == "tum" else [args.out],
                     args.force)

@@ -29,7 +29,7 @@ from robustloc.service.config_toml import to_toml
 from robustloc.service.daemon import Service
 from robustloc.service.export import Replayed, replay_journal, sigma_max
 from robustloc.service.journal import check_single_writer, open_existing
-from robustloc.service.recovery import journaled_estimator_config
+from robustloc.service.recovery import journaled_estimator_config, past_heading_limit
 from robustloc.service.api import health_gist, health_text
 from robustloc.service.foxglove import FAN_CANDIDATES, add_foxglove_arguments, run_view, view_from_args
 from robustloc.service.foxglove import layout as foxglove_layout
@@ -247,10 +247,16 @@ def override_warnings(overridden: dict[str, tuple[str, str]], flags: dict[str, A
     return lines
 
 
-def warn_overrides(replayed: Replayed, config: str | None, journal: str, command: str) -> None:
+def warn_replayed(replayed: Replayed, config: str | None, journal: str, command: str) -> None:
     """``replay`` and ``export``: on stderr, :func:`override_warnings` of what of the
-    --config file the journal overrode (as ``serve`` warns)."""
-    for line in override_warnings(replayed.overridden, {}, _file_keys(config), journal, command):
+    --config file the journal overrode (as ``serve`` warns), and one line when the journal's
+    mission has a heading bound past MAX_HEADING_BOUND_DEG (its estimates are biased)."""
+    lines = override_warnings(replayed.overridden, {}, _file_keys(config), journal, command)
+    if replayed.mission.beyond_heading_limit:
+        lines.append(f"robustloc {command}: warning: the journal {journal} records "
+                     f"{past_heading_limit(replayed.mission)}: its estimates are biased and overconfident "
+                     "(docs/estimator.md)")
+    for line in lines:
         print(line, file=sys.stderr, flush=True)
 
 
@@ -316,7 +322,7 @@ def run_replay(args: argparse.Namespace) -> int:
         raise ConfigError(f"--every must be a positive integer, got {args.every}")
     # the graph the live run built (its estimator, lag, scenario), whatever the defaults now
     replayed = replay_journal(args.journal, args.config, allow_unknown=args.allow_unknown)
-    warn_overrides(replayed, args.config, args.journal, "replay")
+    warn_replayed(replayed, args.config, args.journal, "replay")
     events, timed = replayed.events, replayed.timed
     snaps = [snap for _wall, snap in timed]
     if not snaps:

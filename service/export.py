@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 from robustloc.errors import ConfigError
 from robustloc.graphs.criteria import covariance_criteria
 from robustloc.graphs.estimator import EstimateSnapshot
+from robustloc.graphs.mission import MissionModel
 from robustloc.service.config import load_config
 from robustloc.service.journal import JournalEvent, open_existing
 from robustloc.service.recovery import journaled_estimator_config, overridden_settings, replay_timed
@@ -38,6 +39,8 @@ class Replayed(NamedTuple):
     #: the settings ``config`` asked for that the journal's recorded ones override: key ->
     #: (asked, recorded), as text (service.recovery.overridden_settings, as a restart has them)
     overridden: dict[str, tuple[str, str]]
+    #: the mission model the graph was rebuilt with (the journal's recorded one)
+    mission: MissionModel
 
 
 def replay_journal(journal: str | Path, config: str | Path | None = None, *, allow_unknown: bool = False,
@@ -46,13 +49,14 @@ def replay_journal(journal: str | Path, config: str | Path | None = None, *, all
     live run built (its journaled estimator, lag and the scenario's contents as they were,
     wherever this runs and whatever the file says now; ``config`` for the rest;
     ``allow_unknown``: unknown keys in it are warnings, as load_config), and what of
-    ``config`` the journal overrode."""
+    ``config`` the journal overrode. A journal recorded with a heading bound past
+    MAX_HEADING_BOUND_DEG is replayed as it ran (``Replayed.mission``: the caller warns)."""
     cfg = load_config(config, {"journal": str(journal)}, allow_unknown=allow_unknown)
     with open_existing(journal) as j:
         events = list(j.events())
-    built = journaled_estimator_config(events, cfg, where=f"journal {journal}")
+    built = journaled_estimator_config(events, cfg, where=f"journal {journal}", read_only=True)
     _est, timed = replay_timed(events, built)
-    return Replayed(events, timed, overridden_settings(cfg, built))
+    return Replayed(events, timed, overridden_settings(cfg, built), built.mission())
 
 
 def sigma_max(cov: Any) -> float | None:

@@ -25,7 +25,7 @@ from robustloc.bridges.autopilot import GUIDED
 from robustloc.bridges.messages import Plan
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
-from robustloc.graphs.mission import MissionModel
+from robustloc.graphs.mission import MAX_HEADING_BOUND_DEG, MissionModel
 from robustloc.graphs.records import BEARING_STD_MAX
 from robustloc.service.config import ESTIMATOR_KEYS, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.journal import JournalEvent
@@ -72,13 +72,26 @@ def apply_event(est, ev: JournalEvent | tuple[str, dict]):
     return None
 
 
-def journaled_estimator_config(events, config: ServiceConfig, where: str = "the journal") -> ServiceConfig:
+def past_heading_limit(mission: MissionModel) -> str:
+    """What a journal's mission with MissionModel.beyond_heading_limit is, for its messages."""
+    return (f"heading_bound_deg {mission.heading_bound_deg:g}, past the {MAX_HEADING_BOUND_DEG:g} deg the odometry "
+            "model holds")
+
+
+def journaled_estimator_config(events, config: ServiceConfig, where: str = "the journal", *,
+                               read_only: bool = False) -> ServiceConfig:
     """``config`` with what the journal's first start built the graph with (estimator, lag,
     scenario and the scenario's mission model as it was read then), when it recorded them:
     replay, export and a restart then rebuild the live graph whatever the defaults, the
     flags, the working directory or the scenario file say now. A journal that recorded the
     scenario only by its name or path (an older version) reads it now, with a warning, or
-    raises ConfigError saying so when it is not found. ``where``: the journal, for messages."""
+    raises ConfigError saying so when it is not found. ``where``: the journal, for messages.
+
+    A recorded mission whose heading bound is past MAX_HEADING_BOUND_DEG (a journal of a
+    version without the limit) is read as recorded when ``read_only`` (replay, export: the
+    caller warns that its estimates are biased, MissionModel.beyond_heading_limit) and is a
+    ConfigError otherwise (a restart would go on planning with biased, overconfident
+    estimates)."""
     for ev in events:
         kind, p = (ev.kind, ev.payload) if isinstance(ev, JournalEvent) else ev
         if kind == "config" and isinstance(p.get("estimator"), dict):
@@ -90,8 +103,14 @@ def journaled_estimator_config(events, config: ServiceConfig, where: str = "the 
                 log.warning("journaled estimator settings ignored: %s", exc)
                 break
             if isinstance(mission, dict):
-                return out.with_mission(MissionModel.from_mapping(mission, out.scenario,
-                                                                  where=f"{where}: its recorded mission"))
+                model = MissionModel.from_mapping(mission, out.scenario, where=f"{where}: its recorded mission",
+                                                  heading_limit=False)
+                if model.beyond_heading_limit and not read_only:
+                    raise ConfigError(
+                        f"{where} records {past_heading_limit(model)}: resumed, the mission would be planned on "
+                        "biased, overconfident estimates (docs/estimator.md); robustloc replay and export still "
+                        "read it, a new --journal starts the mission afresh")
+                return out.with_mission(model)
             try:
                 out = out.resolved()
             except ConfigError as exc:

@@ -364,6 +364,25 @@ def test_a_heading_bound_past_the_first_order_models_is_refused_wherever_it_is_s
     assert (hdg.minimum, hdg.maximum) == (0.0, MAX_HEADING_BOUND_DEG)
 
 
+def test_only_a_journals_recorded_mission_read_for_a_replay_keeps_a_heading_bound_past_the_limit():
+    """from_mapping(heading_limit=False), as replay and export read a journal's mission: a
+    finite bound past the limit is kept (beyond_heading_limit says so), every other check
+    holds; the default refuses it as any mission."""
+    from robustloc.graphs.mission import MAX_HEADING_BOUND_DEG, MissionModel
+
+    wide = {"heading_bound_deg": 15, "bearing_bound_deg": 5.0}
+    kept = MissionModel.from_mapping(wide, "m", heading_limit=False)
+    assert kept.heading_bound_deg == 15.0 and kept.beyond_heading_limit and kept.bearing_bound_deg == 5.0
+    assert kept.motion_noise.heading_bound == pytest.approx(math.radians(15.0))
+    assert not MissionModel.from_mapping({"heading_bound_deg": MAX_HEADING_BOUND_DEG}, "m").beyond_heading_limit
+    with pytest.raises(ConfigError, match="heading_bound_deg must be in"):
+        MissionModel.from_mapping(wide, "m")
+    for bad in ({"heading_bound_deg": math.inf}, {"heading_bound_deg": -1.0}, {"heading_bound_deg": True},
+                {**wide, "bearing_bound_deg": 90.0}, {**wide, "sensor_frame": "up"}):
+        with pytest.raises(ConfigError):
+            MissionModel.from_mapping(bad, "m", heading_limit=False)
+
+
 @pytest.mark.slow
 def test_the_first_order_odometry_model_is_consistent_at_the_heading_bound_limit_and_not_past_it(tmp_path, monkeypatch):
     """The measurement behind MAX_HEADING_BOUND_DEG (docs/estimator.md): 20 runs of

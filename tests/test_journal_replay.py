@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 from conftest import free_port, wait_service_reachable
 
-from robustloc.errors import InputError
+from robustloc.errors import ConfigError, InputError
 from robustloc.scenario_files import load_mission
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
@@ -288,3 +288,56 @@ def test_replay_json_prints_every_estimate_unless_every_is_given(demo_run, capsy
     assert thinned == [o["update"] for i, o in enumerate(objects) if i % 10 == 0 or i == len(objects) - 1]
     assert main(["replay", journal]) == 0                     # the table still samples every 10th
     assert len(capsys.readouterr().out.splitlines()) - 1 == len(thinned)
+
+
+def _with_heading_bound(demo_run: Path, to: Path, bound: float) -> Path:
+    """A copy of the demo's journal whose recorded mission has ``heading_bound_deg = bound``
+    (what a version without MAX_HEADING_BOUND_DEG wrote)."""
+    to.mkdir()
+    for f in (demo_run / "out").glob("journal.db*"):
+        (to / f.name).write_bytes(f.read_bytes())
+    with sqlite3.connect(to / "journal.db") as db:
+        n = db.execute("UPDATE events SET payload = json_set(payload, '$.estimator.mission.heading_bound_deg', ?) "
+                       "WHERE kind = 'config'", (bound,)).rowcount
+    assert n >= 1
+    return to / "journal.db"
+
+
+def test_a_journal_past_the_heading_limit_replays_and_exports_as_it_ran_with_a_warning_and_never_resumes(
+        demo_run, tmp_path):
+    """A journal recorded with heading_bound_deg 15 (past the 10 deg limit): replay and export
+    rebuild the graph it ran with (not one clamped to the limit) and say on one line that its
+    estimates are biased; serve on it is refused, one line, nothing written."""
+    wide = _with_heading_bound(demo_run, tmp_path / "wide", 15.0)
+    at_limit = _with_heading_bound(demo_run, tmp_path / "limit", 10.0)
+    replays = {}
+    for name, journal in (("wide", wide), ("limit", at_limit)):
+        replays[name] = robustloc("replay", str(journal), "--json", cwd=tmp_path)
+        assert replays[name].returncode == 0, replays[name].stderr
+    assert replays["limit"].stderr == ""
+    warning, = replays["wide"].stderr.splitlines()
+    assert warning == (f"robustloc replay: warning: the journal {wide} records heading_bound_deg 15, past the 10 deg "
+                       "the odometry model holds: its estimates are biased and overconfident (docs/estimator.md)")
+    last = {name: json.loads(done.stdout.splitlines()[-1]) for name, done in replays.items()}
+    assert last["wide"]["update"] == last["limit"]["update"] >= 25
+    assert last["wide"]["source"] != last["limit"]["source"]   # the 15 deg odometry model, as the run had it
+    exported = robustloc("export", str(wide), "--format", "csv", "--out", str(tmp_path / "w.csv"), cwd=tmp_path)
+    assert exported.returncode == 0 and exported.stderr.splitlines() == [warning.replace("replay", "export", 1)]
+    assert len((tmp_path / "w.csv").read_text().splitlines()) == last["wide"]["update"] + 1
+
+    with sqlite3.connect(wide) as db:
+        before = db.execute("SELECT COUNT(*) FROM events").fetchone()[0]
+    served = robustloc("serve", "--journal", str(wide), "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}",
+                       cwd=tmp_path)
+    err = served.stderr.strip().splitlines()
+    assert served.returncode == 1 and len(err) == 1 and "Traceback" not in served.stderr, served.stderr
+    assert err[0].startswith(f"robustloc serve: error: journal {wide} records heading_bound_deg 15, past the 10 deg")
+    assert "replay and export still read it" in err[0] and "new --journal" in err[0], err
+    with sqlite3.connect(wide) as db:
+        assert db.execute("SELECT COUNT(*) FROM events").fetchone()[0] == before
+    with Journal(wide) as j:   # in process: the same refusal, whatever the asked config says
+        events = list(j.events())
+    with pytest.raises(ConfigError, match="records heading_bound_deg 15"):
+        journaled_estimator_config(events, ServiceConfig(journal=str(wide)))
+    assert journaled_estimator_config(events, ServiceConfig(journal=str(wide)),
+                                      read_only=True).mission().heading_bound_deg == 15.0
