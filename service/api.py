@@ -27,7 +27,10 @@ _MISSION = {"type": "object", "required": ["state", "reason", "steps", "max_step
             "properties": {"state": {"enum": [s.value for s in Mission]}, "reason": {"type": "string"},
                            "steps": {**_INT_MAP, "additionalProperties": {"type": "integer"}},
                            "max_steps": {"type": "integer"},
-                           "paused_by_operator": {**_INT_MAP, "additionalProperties": {"type": "string"}}}}
+                           "paused_by_operator": {**_INT_MAP, "additionalProperties": {"type": "string"}},
+                           "note": {"description": "in a command's reply: \"already <state>\" when the mission "
+                                                   "was in the state the command asks for (nothing changed)",
+                                    "type": "string"}}}
 #: the run-time keys of a config reply, typed as ServiceConfig declares them
 _RUNTIME_PROPERTIES = {f.name: {"type": {"int": "integer", "float": "number", "bool": "boolean", "str": "string"}[f.type]}
                        for f in fields(ServiceConfig) if f.name in RUNTIME_KEYS}
@@ -100,14 +103,22 @@ REPLY_SCHEMAS = {
 }
 
 
+#: the run-time keys that end a mission when met (refused once it is completed)
+BUDGET_KEYS = ("max_steps", "covariance_budget")
+#: the mission commands each state is already the outcome of (answered with a note, nothing changed)
+ALREADY = {Mission.RUNNING: ("start", "resume"), Mission.PAUSED: ("pause",), Mission.STOPPED: ("stop",),
+           Mission.COMPLETED: ("stop",)}
+
+
 class ServiceApi:
     """Queryable handlers (mixed into ServiceCore)."""
 
     def change_config(self, changes: Any) -> dict[str, Any]:
         """Validate, try and apply a run-time config change (journaled first); ConfigError
-        if bad. An invalid change is refused and counted like any bad input; a valid one the
-        planner cannot run (:meth:`_try_config`) is refused too, the config stays as it was,
-        and the refusal is journaled with its reason (never as applied)."""
+        if bad. An invalid change is refused and counted like any bad input, and so is a new
+        budget (BUDGET_KEYS) for a completed mission; a valid one the planner cannot run
+        (:meth:`_try_config`) is refused too, the config stays as it was, and the refusal is
+        journaled with its reason (never as applied)."""
         if not isinstance(changes, dict):
             self.reject("config", "payload must be a JSON object")
             raise ConfigError("config change must be a JSON object")
@@ -116,6 +127,13 @@ class ServiceApi:
         except ConfigError as exc:
             self.reject("config", str(exc))
             raise
+        budgets = [k for k in BUDGET_KEYS if k in changes and getattr(new, k) != getattr(self.config, k)]
+        if budgets and self.mission == Mission.COMPLETED:
+            # a completed mission is over: a new budget would be shown beside steps it did not govern
+            why = (f"cannot change {', '.join(budgets)}: the mission is completed ({self.mission_reason}) and stays "
+                   "so; a new --journal starts another mission")
+            self.reject("config", why)
+            raise ConfigError(why)
         try:
             self._try_config(new)
         except ConfigError as exc:
@@ -155,8 +173,12 @@ class ServiceApi:
         vehicle N alone back to the running mission (from its operator: the only way a
         paused-by-operator vehicle is commanded again; or held for want of bearings); it is
         refused while the mission is not running, which ``resume`` or ``start`` does. A resume
-        without a vehicle leaves operators' vehicles alone."""
+        without a vehicle leaves operators' vehicles alone. A command whose state the mission
+        is already in (a pause of a paused one, a stop of a stopped or completed one, a start
+        or resume of a running one) changes and journals nothing: the status, with ``note``
+        ``"already <state>"``."""
         now = self.clock()
+        was = self.mission
         vs_one = None
         if vehicle is not None:
             vs_one = self.vehicles.get(vehicle)
@@ -188,17 +210,22 @@ class ServiceApi:
                 if vs.link == Link.READY:
                     self._resume_vehicle(vs, now)
         elif command == "pause":
-            if self.mission != Mission.RUNNING:
+            if self.mission not in (Mission.RUNNING, Mission.PAUSED):
                 self.reject("mission", f"pause: mission is {self.mission}")
                 raise ConfigError(f"cannot pause a {self.mission} mission")
-            self._set_mission(Mission.PAUSED, "request")
+            if self.mission == Mission.RUNNING:
+                self._set_mission(Mission.PAUSED, "request")
         elif command == "stop":
-            if self.mission != Mission.COMPLETED:   # a completed mission stays so: nothing is left to stop
+            # a stopped mission keeps why it stopped; a completed one stays so: nothing is left to stop
+            if self.mission not in (Mission.STOPPED, Mission.COMPLETED):
                 self._set_mission(Mission.STOPPED, "request")
         else:
             self.reject("mission", f"unknown mission command {command!r}")
             raise ConfigError(f"unknown mission command {command!r}: use start, pause, resume, stop or status")
-        return self.mission_status()
+        status = self.mission_status()
+        if command in ALREADY.get(was, ()) and vs_one is None:
+            status["note"] = f"already {was}"
+        return status
 
     def _resume_vehicle_request(self, vs: Any, now: float) -> None:
         """``{"command": "resume", "vehicle": N}``: vehicle N alone goes on with the running

@@ -7,6 +7,8 @@ Link (:class:`Link`)::
     ready -> configuring (the vehicle left GUIDED/armed) ; any -> lost (no heartbeat for
     heartbeat_timeout: stop commanding) -> configuring (heartbeat back; resend the target)
     any -> rebooted (its clock went back: out of the mission, never commanded again)
+    heard in a completed mission -> connected (not GUIDED and armed; the service sets it up
+    no more) or ready (GUIDED and armed), as its heartbeat shows
 
 Step of a vehicle (:class:`Phase`)::
 
@@ -123,6 +125,7 @@ class Link(enum.StrEnum):
     WAITING = "waiting"
     CONFIGURING = "configuring"
     READY = "ready"
+    CONNECTED = "connected"   # heard, the mission completed: nothing sets it up again
     LOST = "lost"
     REBOOTED = "rebooted"
 
@@ -557,13 +560,14 @@ class VehicleControl:
         its boot may have gone before the service listened). In any mission state (idle
         before a start too: a view maps through the origin before the first plan): the
         request only asks the vehicle to send a message, it changes nothing on it. Only of
-        a vehicle whose link is configuring or ready and whose clock was seen to go on;
+        a vehicle whose link is configuring, ready or connected and whose clock was seen to go on;
         never of one an operator took over, nor of a rebooted one (its new origin would be
         ignored, :meth:`_on_origin`). Its COMMAND_ACK is told from a ground station's by
         ``origin_asked``."""
         for vs in self.vehicles.values():
             if vs.origin is not None or vs.origin_wall is None or vs.origin_requests >= ORIGIN_REQUESTS \
-                    or vs.link not in (Link.CONFIGURING, Link.READY) or vs.control != Control.SERVICE \
+                    or vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
+                    or vs.control != Control.SERVICE \
                     or not vs.clock_checked \
                     or now - vs.origin_wall < self.config.command_retry:
                 continue
@@ -657,6 +661,9 @@ class VehicleControl:
                          else " while its link was lost")
                 self._operator_takeover(vs, f"left GUIDED/armed (mode {vs.mode}, armed {vs.armed}) without a "
                                             "command of the service" + where)
+        if self.mission == Mission.COMPLETED and vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED):
+            # the mission is over (it never runs again): the link says what the vehicle is in
+            vs.link = Link.READY if guided else Link.CONNECTED
         if vs.link == Link.CONFIGURING:
             self._configure(vs, now)
 

@@ -54,11 +54,20 @@ def test_get_returns_each_queryable_under_its_own_key_and_the_latest_estimate_an
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
             assert got.wait(10), "a late advanced subscriber got no estimate"
             sub.undeclare()
-            # a completed mission stays completed: a stop changes nothing, a resume is refused
+            # a completed mission stays completed: a stop changes nothing, a resume is refused,
+            # and so is a new step budget; the rover, in the service's HOLD, is connected
             ask = keys.service_queryable("robustloc", "mission")
             after = {c: [json.loads(r.ok.payload.to_bytes()) for r in
                          client.get(ask, payload=json.dumps({"command": c}).encode(), timeout=5.0) if r.ok]
                      for c in ("stop", "resume")}
+            budget = [json.loads(r.ok.payload.to_bytes()) for r in client.get(
+                keys.service_queryable("robustloc", "config"), payload=b'{"max_steps": 40}', timeout=5.0) if r.ok]
+
+            def link() -> str:
+                state = replies(client, keys.service_queryable("robustloc", "state"))
+                return json.loads(next(iter(state.values())))["vehicles"]["1"]["link"] if state else ""
+
+            assert wait_until(lambda: link() == "connected", 10), link()
         m.stop_sims()
     finally:
         m.close()
@@ -78,6 +87,9 @@ def test_get_returns_each_queryable_under_its_own_key_and_the_latest_estimate_an
     assert other_vehicle == {}
     assert Estimate.from_bytes(late[0]) == m.estimates[-1]
     assert after["stop"][0]["ok"] and after["stop"][0]["mission"]["state"] == "completed", after
+    assert after["stop"][0]["mission"]["note"] == "already completed", after
+    assert budget[0]["ok"] is False and "the mission is completed" in budget[0]["error"], budget
+    assert state["mission"]["max_steps"] == 4
     assert not after["resume"][0]["ok"] and "already completed" in after["resume"][0]["error"], after
 
 

@@ -524,10 +524,11 @@ def test_fuzz_mission_queryable(rig, nightly):
             payload = mission_payload(spec)
             reply = check_bad(rig, "mission", lambda: rig.core.request("mission", payload), spec)
             assert reply["ok"] is False and reply["error"], spec
-        n = rig.journal.count()
+        n = rig.journal.count()   # valid commands right after: each a transition, journaled
+        assert rig.core.request("mission", b'{"command": "start"}')["mission"]["state"] == "running"
         reply = rig.core.request("mission", b'{"command": "stop"}')
         assert reply["ok"] is True and reply["mission"]["state"] == "stopped"
-        assert rig.journal.count() == n + 1
+        assert rig.journal.count() == n + 2
 
     run()
     assert TALLY["mission"] >= n_examples(nightly) * BATCH

@@ -191,6 +191,11 @@ def test_mission_pause_resume_and_bearing_rejections(tmp_path):
             assert wait_until(lambda: len(m.plans) >= 3, 30)
             paused = query_json(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})
             assert paused["mission"]["state"] == "paused"
+            # a second pause (a nervous operator, a script's retry): the same state, said so, nothing journaled
+            twice = query_json(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})
+            assert twice["ok"] and (twice["mission"]["state"], twice["mission"]["reason"], twice["mission"]["note"]) \
+                == ("paused", paused["mission"]["reason"], "already paused"), twice
+            assert svc.core.counters["rejected.mission"] == 0
             time.sleep(0.3)  # let an in-flight step finish
             n = len(m.plans)
             # nothing is planned while paused (the rover reaches its target and waits)
@@ -212,6 +217,8 @@ def test_mission_pause_resume_and_bearing_rejections(tmp_path):
             with Journal(tmp_path / "journal.db") as j:
                 # the arming look and 12 steps: the rejected ones never reached the journal
                 assert j.count("bearing") == 13
+                assert [e.payload["state"] for e in j.events(("mission",))] == ["running", "paused", "running",
+                                                                                 "completed"]
         m.stop_sims()
     finally:
         m.close()

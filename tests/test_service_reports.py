@@ -1,6 +1,9 @@
 """What the service says about itself over Zenoh: the estimate's time is the journal's wall
 of its update (live and after a restart), the diagnostics name the service and their time,
-and its health read as text names why it is degraded."""
+and its health read as text names why it is degraded. In process, on a clock the test
+moves: a completed mission's vehicles are ``connected`` (not ``configuring``), its budgets
+are no longer changed, and a mission command whose state the mission is already in is
+answered with a note, nothing journaled."""
 
 from __future__ import annotations
 
@@ -117,3 +120,95 @@ def test_the_gist_of_a_held_vehicles_refused_bearings_does_not_change_with_each_
     assert health_gist(a) == health_gist(b) != health_gist(text(0, ""))
     assert health_gist(text(3, "x (y): z", also="vehicle 2: heartbeat lost")) != health_gist(a)
     assert "vehicle 2: heartbeat lost" in health_gist(text(3, "x (y): z", also="vehicle 2: heartbeat lost"))
+
+
+def _mission_events(path) -> list[str]:
+    with Journal(path) as j:
+        return [e.payload["state"] for e in j.events(("mission",))]
+
+
+def test_a_completed_missions_vehicles_are_connected_and_its_budgets_stay_as_it_completed(tmp_path):
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+    from test_faults_reboot import Rovers
+
+    from robustloc.bridges.autopilot import GUIDED, HOLD
+
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        assert rig.core.request("config", b'{"max_steps": 3}')["ok"]
+        while rig.core.mission == "running":
+            rig.step(1)
+        vs = rig.core.vehicles[1]
+        assert rig.core.mission_status()["reason"] == "step budget met: 3 steps per vehicle" and vs.steps == 3
+        assert vs.link == "configuring"   # its own HOLD (on_complete) is on the way
+        rig.heartbeat(1, HOLD, True)
+        assert vs.link == "connected", vs.link
+        def driving() -> list:   # what sets a vehicle up or moves it: all but the requests for its origin
+            return [m for _v, m in rig.out.sent if getattr(m, "command", None) != mavlink2.MAV_CMD_REQUEST_MESSAGE]
+
+        sent = len(driving())
+        for _ in range(4):   # nothing sets it up again
+            rig.now += 1.0
+            rig.heartbeat(1, HOLD, True)
+            rig.core.tick(rig.now)
+        assert vs.link == "connected" and len(driving()) == sent
+        assert rig.core.counters["command.request_origin"] >= 1   # a view still maps through its origin
+        assert rig.core.state()["vehicles"][1]["link"] == "connected"
+        rig.heartbeat(1, GUIDED, True)   # an operator's GUIDED: the link says what it hears
+        assert vs.link == "ready"
+        rig.heartbeat(1, HOLD, True)
+        assert vs.link == "connected"
+        events = rig.journal.count()
+        refused = rig.core.counters["rejected.config"]
+        for change in (b'{"max_steps": 10}', b'{"covariance_budget": 0.01}', b'{"max_steps": 10, "candidates": 90}'):
+            reply = rig.core.request("config", change)
+            assert reply["ok"] is False and "\n" not in reply["error"], reply
+            assert reply["error"].startswith("cannot change ") and "the mission is completed (step budget met: " \
+                "3 steps per vehicle)" in reply["error"] and "new --journal" in reply["error"], reply
+        assert rig.core.counters["rejected.config"] == refused + 3
+        assert rig.core.config.max_steps == 3 and rig.core.mission_status()["max_steps"] == 3
+        assert rig.journal.count() == events   # nothing journaled
+        assert rig.core.request("config", b'{"max_steps": 3, "candidates": 90}')["ok"]   # the same budget: not a change
+        assert rig.core.request("config", b'{"candidates": 72}')["ok"]
+        stop = rig.core.request("mission", b'{"command": "stop"}')
+        assert stop["ok"] and stop["mission"]["state"] == "completed" and stop["mission"]["note"] == "already completed"
+    finally:
+        rig.journal.close()
+    again = Rovers(tmp_path, vehicles=(1,), heard=False)   # restarted on the completed journal
+    try:
+        again.t_ms[1] = rig.t_ms[1] + 30_000
+        again.heartbeat(1, HOLD, True)
+        assert again.core.mission == "completed" and again.core.vehicles[1].link == "connected"
+        assert again.core.mission_status()["max_steps"] == 3
+    finally:
+        again.journal.close()
+
+
+def test_a_mission_command_whose_state_the_mission_is_in_changes_nothing_and_says_so(tmp_path):
+    from test_faults_reboot import Rovers
+
+    rig = Rovers(tmp_path, vehicles=(1,))
+    path = rig.config.journal
+    try:
+        rig.step(1)
+        ask = lambda c: rig.core.request("mission", ('{"command": "%s"}' % c).encode())   # noqa: E731
+        first = ask("pause")
+        assert first["ok"] and first["mission"]["state"] == "paused" and "note" not in first["mission"]
+        events = rig.journal.count()
+        again = ask("pause")
+        assert again["ok"] and again["mission"] == {**first["mission"], "note": "already paused"}, again
+        assert rig.journal.count() == events and rig.core.counters["rejected.mission"] == 0
+        assert ask("resume")["mission"].get("note") is None
+        assert ask("resume")["mission"]["note"] == "already running"
+        assert ask("start")["mission"]["note"] == "already running"
+        assert ask("stop")["mission"].get("note") is None
+        stopped = rig.core.mission_status()
+        again = ask("stop")
+        assert again["mission"] == {**stopped, "note": "already stopped"}
+        refused = ask("pause")   # nothing to pause: still refused, counted
+        assert refused["ok"] is False and refused["error"] == "cannot pause a stopped mission"
+        assert rig.core.counters["rejected.mission"] == 1
+        assert ask("status")["mission"].get("note") is None
+    finally:
+        rig.journal.close()
+    assert _mission_events(path) == ["running", "paused", "running", "stopped"]
