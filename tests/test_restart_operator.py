@@ -108,6 +108,31 @@ def test_what_the_service_left_the_vehicle_in_is_taken_back_after_a_restart(tmp_
         again.journal.close()
 
 
+def test_a_guided_the_service_asked_for_just_before_a_crash_is_taken_for_the_operators(tmp_path):
+    """After its own HOLD (a stop) a resume asks for GUIDED; the service dies before a
+    heartbeat shows it, so the journal ends at its own HOLD. GUIDED found after the restart
+    may be its own request's or an operator's made while it was down: the restart takes the
+    side where a human wins (paused by its operator, one resume hands it back), not the one
+    where it would drive a vehicle a human has (docs/reliability.md#restarts)."""
+    rig = _driven(tmp_path)
+    assert rig.core.request("mission", b'{"command": "stop"}')["ok"]
+    _heard(rig, 1, HOLD, True, seconds=1.0)   # its own HOLD shows
+    assert rig.core.request("mission", b'{"command": "resume"}')["ok"]
+    rig.now += 1.5
+    rig.core.tick(rig.now)
+    assert _modes_sent(rig, 1)[-1] == SET_GUIDED and rig.core.vehicles[1].guided_asked
+    again = _restart(rig, tmp_path)
+    try:
+        _heard(again, 1, GUIDED, True, seconds=1.0)
+        vs = again.core.vehicles[1]
+        assert vs.control == "paused-by-operator" and "while the service was down" in vs.control_reason, vs
+        assert again.out.sent == []
+        assert again.core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
+        assert vs.control == "service" and vs.link == "ready"
+    finally:
+        again.journal.close()
+
+
 @pytest.mark.parametrize("mode,armed,auto,resumed", [
     (HOLD, True, True, True),      # its GCS failsafe, and the setting lets the service take it back
     (HOLD, True, False, False),    # the same without the setting: its operator's
