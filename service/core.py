@@ -490,13 +490,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             if vs.report_gate is not None:
                 # after an outage, its reported destination before any target (_send_target): no
                 # arrival or bearing timeout meanwhile; when the wait ends without a report, as before it
-                if now < vs.report_gate:
+                if not self._report_gate_open(vs, now):
                     continue
-                vs.report_gate = None
-                self.counters["vehicle.no_target_report"] += 1
                 if vs.resume_pending:
-                    vs.resume_pending = False
-                    self._resume_vehicle(vs, now)
+                    self._retry_withheld(vs, now)
                     continue
             if vs.phase == Phase.MOVING and vs.telemetry and \
                     self._waited(vs.target_wall, now) > self.config.arrival_timeout:

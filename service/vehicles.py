@@ -238,7 +238,9 @@ class VehicleState:
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
     plan_time: float | None = None   # vehicle time of a target restored from the journal
     early: list = field(default_factory=list)   # Bearings received before the first position
-    resume_pending: bool = False     # restored target: resume on the first telemetry sample
+    #: a resume left for later (VehicleControl._retry_withheld): a restored target before live
+    #: telemetry, or one the report gate holds back
+    resume_pending: bool = False
     back_since: float | None = None  # wall of the first of the samples on a restarted clock
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
@@ -499,9 +501,7 @@ class VehicleControl:
         if vs.reports_own_target(x, y):
             if vs.report_gate is not None:   # its destination is the service's: targets may go again
                 vs.report_gate = None
-                if vs.resume_pending and vs.link == Link.READY and self.mission == Mission.RUNNING:
-                    vs.resume_pending = False
-                    self._resume_vehicle(vs, now)
+                self._retry_withheld(vs, now)
             return
         if not vs.target_shown and self._waited(vs.own_target_wall, now) <= self.config.heartbeat_timeout:
             self.counters["vehicle.target_report_before_own"] += 1
@@ -726,9 +726,7 @@ class VehicleControl:
                 arrival = t if vs.plan_time is None else min(t, vs.plan_time + 1e-3)
                 vs.phase, vs.arrival_time, vs.arrival_wall = Phase.AWAITING_BEARING, arrival, now
                 vs.plan_time = None
-        if vs.resume_pending and vs.link == Link.READY and self.mission == Mission.RUNNING:
-            vs.resume_pending = False
-            self._resume_vehicle(vs, now)
+        self._retry_withheld(vs, now)
         self._release_held(vs, now)
 
     def _register_without_heading(self, vs: VehicleState, now: float) -> None:
@@ -821,6 +819,28 @@ class VehicleControl:
         else:
             self.counters["command.arm"] += 1
             self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, Arm(True)))
+
+    def _report_gate_open(self, vs: VehicleState, now: float) -> bool:
+        """No wait for the vehicle's reported destination (:attr:`VehicleState.report_gate`)
+        holds its targets back: none was set, or its time ran out without the report (then
+        it is cleared and counted, and targets go as before it)."""
+        if vs.report_gate is None:
+            return True
+        if now < vs.report_gate:
+            return False
+        vs.report_gate = None   # no report came (its SRn_EXT_STAT 0, or no origin)
+        self.counters["vehicle.no_target_report"] += 1
+        return True
+
+    def _retry_withheld(self, vs: VehicleState, now: float) -> None:
+        """The one re-try of what :meth:`_resume_vehicle` left for later
+        (:attr:`VehicleState.resume_pending`: a restored target waiting for live telemetry,
+        a target held back by the report gate), once the vehicle is ready and the mission
+        runs: on each telemetry sample, when the vehicle reports its own destination, and
+        when the gate's time runs out (tick)."""
+        if vs.resume_pending and vs.link == Link.READY and self.mission == Mission.RUNNING:
+            vs.resume_pending = False
+            self._resume_vehicle(vs, now)
 
     def _resume_vehicle(self, vs: VehicleState, now: float) -> None:
         if vs.phase in (Phase.DONE, Phase.OUT) or not vs.registered:
@@ -993,14 +1013,10 @@ class VehicleControl:
     def _send_target(self, vs: VehicleState, now: float, resend: bool = False) -> None:
         if vs.link != Link.READY or vs.control != Control.SERVICE or self.mission != Mission.RUNNING:
             return
-        if vs.report_gate is not None:
-            if now < vs.report_gate:
-                # after an outage: its reported destination first (:meth:`_on_reported_target`);
-                # tried again on its next telemetry sample, or when the wait ends (tick)
-                vs.resume_pending = True
-                return
-            vs.report_gate = None   # no report came (its SRn_EXT_STAT 0, or no origin): as before
-            self.counters["vehicle.no_target_report"] += 1
+        if not self._report_gate_open(vs, now):
+            # after an outage: its reported destination first (:meth:`_on_reported_target`)
+            vs.resume_pending = True   # :meth:`_retry_withheld`
+            return
         x, y = vs.target
         vs.target_wall = now
         self.counters["command.target_resent" if resend else "command.target"] += 1
