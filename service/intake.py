@@ -106,9 +106,9 @@ class BearingIntake:
         # + one ms (the boot clock's resolution): the mapped time is then at or just after the
         # true one, so it is tied to the telemetry sample at its time, not the one before
         mapped = b.time - vs.unix_offset + BOOT_CLOCK_RESOLUTION
-        self._admit(vs, dataclasses.replace(b, time=mapped, clock="boot"), now)
+        self._admit(vs, dataclasses.replace(b, time=mapped, clock="boot"), now, unix_time=b.time)
 
-    def _admit(self, vs: VehicleState, b: Bearing, now: float) -> None:
+    def _admit(self, vs: VehicleState, b: Bearing, now: float, unix_time: float | None = None) -> None:
         """A bearing on the vehicle's boot clock: early, or checked."""
         if not vs.registered and vs.first_position is not None and b.frame == "world":
             # the start pose waits for the heading only for a body-frame bearing
@@ -124,9 +124,12 @@ class BearingIntake:
             vs.early.append(b)
             self.counters["bearing.before_position" if vs.first_position is None else "bearing.before_heading"] += 1
             return
-        self._check_bearing(vs, b, now)
+        self._check_bearing(vs, b, now, unix_time)
 
-    def _check_bearing(self, vs: VehicleState, b: Bearing, now: float) -> None:
+    def _check_bearing(self, vs: VehicleState, b: Bearing, now: float, unix_time: float | None = None) -> None:
+        """Check a boot-clock bearing against the vehicle's track; ``unix_time``: its stamp as
+        sent, when it came Unix-stamped, so that a refusal for its time names the clock the
+        sensor used (a sensor clock off the autopilot's GPS time reads as an offset there)."""
         key = bearing_key(b.sensor, b.seq, b.time, b.azimuth)
         known = vs.seen(key)
         if known is not None:
@@ -145,19 +148,27 @@ class BearingIntake:
         # until live telemetry arrives (just after a restart) the newest journaled pose is the reference
         ref = vs.newest_time
         if b.time > ref + FUTURE_TOLERANCE:
+            if unix_time is not None:
+                self._refuse_bearing(b.vehicle,
+                    f"Unix time {_seconds(unix_time)} s is {_seconds(b.time - ref, 1)} s ahead of vehicle "
+                    f"{b.vehicle}'s telemetry{_unix_clock_hint(b)}")
+                return
             hint = ' (a Unix time? send it with "clock": "unix")' if b.time > UNIX_LOOKING else ""
             self._refuse_bearing(b.vehicle,
                 f"timestamp {_seconds(b.time)} s is {_seconds(b.time - ref, 1)} s ahead of "
                 f"vehicle {b.vehicle}'s telemetry on its boot clock" + hint)
             return
+        # a Unix-stamped bearing's reason names the stamp it was sent with, then where it fell
+        stamp = f"timestamp {b.time:.3f} s" if unix_time is None else f"Unix time {_seconds(unix_time)} s"
+        hint = "" if unix_time is None else _unix_clock_hint(b)
         if b.time < vs.last_bearing_time - self.config.reorder_window:
-            self._refuse_bearing(b.vehicle, f"out of order by {vs.last_bearing_time - b.time:.3f} s "
-                                            f"> reorder window {self.config.reorder_window} s")
+            late = "out of order" if unix_time is None else f"{stamp} out of order"
+            self._refuse_bearing(b.vehicle, f"{late} by {vs.last_bearing_time - b.time:.3f} s "
+                                            f"> reorder window {self.config.reorder_window} s{hint}")
             return
         if b.time < vs.first_pose_time - self.config.reorder_window:
-            self._refuse_bearing(b.vehicle,
-                f"timestamp {b.time:.3f} s predates vehicle {b.vehicle}'s first position "
-                f"({vs.first_pose_time:.3f} s)")
+            self._refuse_bearing(b.vehicle, f"{stamp} predates vehicle {b.vehicle}'s first position "
+                                            f"({vs.first_pose_time:.3f} s){hint}")
             return
         if vs.back_since is not None:
             # the telemetry is behind its newest sample: the clock may have restarted, and
@@ -245,6 +256,13 @@ class BearingIntake:
         apply_event(self.est, ("vehicle", ev))
         vs.registered = True
         vs.start_poses(t, (x, y), self.history)
+
+
+def _unix_clock_hint(b: Bearing) -> str:
+    """The end of a refusal of a Unix-stamped bearing for its time: where its stamp fell on the
+    vehicle's boot clock, and the usual cause (the sensor's clock off the autopilot's GPS time)."""
+    return (f" (mapped through its SYSTEM_TIME to {_seconds(b.time)} s on its boot clock): is the "
+            f"clock of sensor {b.sensor!r} synchronised with the autopilot's GPS time?")
 
 
 def _seconds(t: float, decimals: int = 3) -> str:

@@ -130,3 +130,35 @@ def test_a_unix_bearing_waits_for_system_time_then_maps_and_a_boot_bearing_in_un
             Bearing(vehicle=1, time=1.0, azimuth=1.0, frame="world", sigma=0.1, clock="gps")
     finally:
         journal.close()
+
+
+@pytest.mark.parametrize("offset", [3600.0, -3600.0], ids=["sensor-clock-1h-ahead", "sensor-clock-1h-behind"])
+def test_a_unix_bearing_from_a_clock_an_hour_off_is_refused_naming_the_sensors_clock(tmp_path, offset):
+    """A sensor computer whose clock is an hour off the autopilot's GPS time (a time-zone
+    slip): its bearing is refused, and the one line says it was a Unix stamp, where that fell
+    on the vehicle's boot clock and that the sensor's clock is the suspect, not a late
+    bearing "out of order" or a boot time the sensor never sent."""
+    from test_policy import Outputs, _mav, _wire
+
+    from robustloc.service.core import ServiceCore
+
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    journal = Journal(config.journal)
+    try:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+        mav = _mav(1)
+        unix = 1.8e9
+        core.handle_mavlink(1, _wire(mav, mav.system_time_encode(int(unix * 1e6), 2000)), 10.0)
+        for ms in (2000, 2100):
+            core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(ms, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
+        core.handle_bearing_payload(1, _bearing(unix + 0.05, "unix"), 10.0)   # in sync: accepted
+        assert [ev["time"] for kind, _v, ev in core._staged if kind == "bearing"] == [pytest.approx(2.051)]
+        staged = list(core._staged)
+        core.handle_bearing_payload(1, _bearing(unix + 0.08 + offset, "unix"), 10.0)
+        reason = core.rejections[-1]["reason"]
+        assert core.counters["rejected.bearing"] == 1 and core._staged == staged
+        assert f"Unix time {unix + 0.08 + offset:.3f} s" in reason, reason
+        assert "SYSTEM_TIME" in reason and "synchronised with the autopilot's GPS time" in reason, reason
+        assert core.vehicles[1].bearing_refusal == reason
+    finally:
+        journal.close()
