@@ -50,6 +50,9 @@ def register(subparsers: Any) -> None:
     vis.add_argument("--threshold", type=int, default=128, help="grey level threshold (default 128)")
     vis.add_argument("--min-area", type=int, default=4, help="smallest blob, px (default 4)")
     vis.add_argument("--sigma-px", type=float, default=0.5, help="centroid noise, px (default 0.5)")
+    vis.add_argument("--max-area-fraction", type=float, default=None,
+                     help="largest blob, a fraction of the image; a larger one (a saturated frame, glare) gives "
+                          "no bearing (default 0.01)")
     vis.add_argument("--to-world", action="store_true",
                      help="rotate body-frame bearings to the world frame with the frame's heading")
     vis.add_argument("--bearing-key", dest="bearing_key", metavar="FILE",
@@ -108,8 +111,9 @@ def run_vision(args: argparse.Namespace, stop: threading.Event | None = None,
     keys.check_vehicle_id(args.vehicle, "--vehicle")
     if args.duration < 0:
         raise InputError("--duration must be >= 0 s")
+    largest = {} if args.max_area_fraction is None else {"max_area_fraction": args.max_area_fraction}
     settings = VisionSettings(threshold=args.threshold, min_area=args.min_area, sigma_px=args.sigma_px,
-                              to_world=args.to_world)
+                              to_world=args.to_world, **largest)
     signer = PayloadKeys(args.bearing_key, (args.vehicle,)) if getattr(args, "bearing_key", None) else None
     with open_session(settings_from_args(args)) as session, \
             VisionBridge(session, args.vehicle, args.prefix, settings, bearing_keys=signer) as bridge:

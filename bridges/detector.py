@@ -1,9 +1,10 @@
 """Source detection in one camera image: the single bright blob and its azimuth (OpenCV).
 
 Image columns and azimuths follow :mod:`robustloc.bridges.camera` (continuous px,
-pixel i centred at i + 0.5; azimuth rad, camera frame). A frame with no blob or with
-several blobs gives no azimuth and its reason, which is also the vision bridge's
-counter name.
+pixel i centred at i + 0.5; azimuth rad, camera frame). A frame with no blob, with
+several blobs, or with a bright region larger than a point source can be (a saturated
+or glared frame, whose centroid is no direction at all) gives no azimuth and its
+reason, which is also the vision bridge's counter name.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from robustloc.bridges.camera import CameraModel, Equirectangular360
 # no-azimuth reasons (Detection.reason; diagnostic counter names)
 NO_BLOB = "no_blob"
 SEVERAL_BLOBS = "several_blobs"
+BLOB_TOO_LARGE = "blob_too_large"
+MAX_AREA_FRACTION = 0.01   # of the image: a disc of radius 31 px at 640x480 (the SITL's source: 6 px)
 
 
 @dataclass(frozen=True)
@@ -32,7 +35,7 @@ class Blob:
 @dataclass(frozen=True)
 class Detection:
     """Result of :func:`detect_source`: azimuth (rad, camera frame) and its sigma (rad),
-    or azimuth None with ``reason`` ("no_blob" / "several_blobs")."""
+    or azimuth None with ``reason`` ("no_blob" / "several_blobs" / "blob_too_large")."""
 
     azimuth: float | None
     sigma: float | None
@@ -86,15 +89,19 @@ def find_blobs(gray: np.ndarray, *, threshold: int = 128, min_area: int = 4, wra
 
 
 def detect_source(image: np.ndarray, camera: CameraModel, *, threshold: int = 128, min_area: int = 4,
-                  sigma_px: float = 0.5) -> Detection:
+                  sigma_px: float = 0.5, max_area_fraction: float = MAX_AREA_FRACTION) -> Detection:
     """Azimuth of the single bright blob in ``image`` through ``camera``.
 
     sigma_px: assumed centroid noise, px; the bearing sigma is sigma_px * |d az / dx|.
-    No blob or several blobs: azimuth None and the reason.
+    max_area_fraction: a blob above this fraction of the image is no point source (a
+    saturated frame, the sun, a lit wall; its centroid is the middle of the glare).
+    No blob, several blobs, or a blob too large: azimuth None and the reason.
     """
     blobs = find_blobs(image, threshold=threshold, min_area=min_area, wrap=isinstance(camera, Equirectangular360))
     if not blobs:
         return Detection(None, None, NO_BLOB)
+    if any(b.area > max_area_fraction * camera.width * camera.height for b in blobs):
+        return Detection(None, None, BLOB_TOO_LARGE, tuple(blobs))
     if len(blobs) > 1:
         return Detection(None, None, SEVERAL_BLOBS, tuple(blobs))
     blob = blobs[0]

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import zenoh
 
 from robustloc.bridges import keys
-from robustloc.bridges.detector import NO_BLOB, SEVERAL_BLOBS, detect_source
+from robustloc.bridges.detector import BLOB_TOO_LARGE, MAX_AREA_FRACTION, NO_BLOB, SEVERAL_BLOBS, detect_source
 from robustloc.bridges.frames import FrameError, decode_frame
 from robustloc.bridges.messages import Bearing, Diagnostics, Rejection
 from robustloc.bridges.signing import PayloadKeys
@@ -37,13 +37,15 @@ WRONG_VEHICLE = "wrong_vehicle"
 
 @dataclass(frozen=True)
 class VisionSettings:
-    """Detector settings: threshold (grey level), min_area (px), sigma_px (px);
+    """Detector settings: threshold (grey level), min_area (px), sigma_px (px),
+    max_area_fraction (of the image: a larger blob is glare, no bearing);
     to_world: rotate body-frame azimuths by the frame's heading when it has one;
     diagnostics_interval: s between Diagnostics publications (0: only on close)."""
 
     threshold: int = 128
     min_area: int = 4
     sigma_px: float = 0.5
+    max_area_fraction: float = MAX_AREA_FRACTION
     to_world: bool = False
     diagnostics_interval: float = 5.0
     queue_size: int = 4
@@ -56,6 +58,8 @@ class VisionSettings:
             raise InputError(f"min_area must be >= 1 px, got {self.min_area!r}")
         if not (self.sigma_px > 0 and math.isfinite(self.sigma_px)):
             raise InputError(f"sigma_px must be > 0 px, got {self.sigma_px!r}")
+        if not 0 < self.max_area_fraction <= 1:
+            raise InputError(f"max_area_fraction must be in (0, 1], got {self.max_area_fraction!r}")
         if self.diagnostics_interval < 0 or self.queue_size < 1:
             raise InputError("diagnostics_interval must be >= 0 s and queue_size >= 1")
 
@@ -65,7 +69,7 @@ class VisionBridge:
 
     Frames are decoded and analysed on a worker thread (the Zenoh thread only queues the
     bytes; when the queue is full the oldest frame is dropped and counted). Frames with no
-    or several blobs, undecodable frames and frames of another vehicle publish nothing and
+    or several blobs or a blob too large for a point source, undecodable frames and frames of another vehicle publish nothing and
     are counted with their reason; :meth:`diagnostics` returns the counters and recent
     rejections, also published on ``<prefix>/diagnostics``.
     """
@@ -87,7 +91,7 @@ class VisionBridge:
         self.diagnostics_key = keys.diagnostics(prefix)
         self.component = f"vision-bridge/{vehicle}"
         self._counters: dict[str, int] = dict.fromkeys(
-            ("frames", "bearings", NO_BLOB, SEVERAL_BLOBS, BAD_FRAME, WRONG_VEHICLE, "dropped"), 0)
+            ("frames", "bearings", NO_BLOB, SEVERAL_BLOBS, BLOB_TOO_LARGE, BAD_FRAME, WRONG_VEHICLE, "dropped"), 0)
         self._rejections: collections.deque[Rejection] = collections.deque(maxlen=self.settings.last_rejections)
         self._lock = threading.Lock()
         self._callbacks: list[Callable[[Bearing], None]] = []
@@ -126,7 +130,8 @@ class VisionBridge:
             self._reject(WRONG_VEHICLE, meta.time, f"frame from vehicle {meta.vehicle}")
             return None
         s = self.settings
-        det = detect_source(image, meta.camera, threshold=s.threshold, min_area=s.min_area, sigma_px=s.sigma_px)
+        det = detect_source(image, meta.camera, threshold=s.threshold, min_area=s.min_area, sigma_px=s.sigma_px,
+                            max_area_fraction=s.max_area_fraction)
         if not det.ok:
             self._reject(det.reason, meta.time, f"{len(det.blobs)} blobs")
             return None

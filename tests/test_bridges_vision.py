@@ -13,7 +13,7 @@ from conftest import wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing, Diagnostics, wrap_angle
 from robustloc.bridges.camera import Equirectangular360, Pinhole
-from robustloc.bridges.detector import NO_BLOB, SEVERAL_BLOBS, detect_source
+from robustloc.bridges.detector import BLOB_TOO_LARGE, NO_BLOB, SEVERAL_BLOBS, detect_source
 from robustloc.bridges.frames import FrameError, FrameMeta, camera_from_dict, decode_frame, encode_frame
 from robustloc.bridges.vision import VisionBridge, VisionSettings
 from robustloc.errors import InputError
@@ -83,6 +83,30 @@ def test_no_blob_and_two_blobs_rejected_with_reason():
     assert two_pinhole.reason == SEVERAL_BLOBS
 
 
+@pytest.mark.parametrize("camera", [EQUI, Pinhole(640, 480, 60.0)], ids=["equirectangular", "pinhole-60"])
+def test_a_saturated_or_glared_frame_gives_no_bearing(camera):
+    """A frame blown out to white, or half of it lit (the sun, a wall): one huge "blob" whose
+    centroid is the middle of the glare. It was published as a bearing at the camera axis
+    (or the glare's middle) with the half-pixel sigma of a point source; now refused."""
+    rng = np.random.default_rng(5)
+    white = np.full((camera.height, camera.width), 255, np.uint8)
+    half = render_frame(None, camera, rng)
+    half[:, camera.width // 2:] = 250
+    for image in (white, half):
+        det = detect_source(image, camera)
+        assert not det.ok and det.reason == BLOB_TOO_LARGE and det.azimuth is None
+    # glare beside the source: no bearing either (the exposure is not to be trusted)
+    glare = render_frame(0.2, camera, rng)
+    glare[:camera.height // 3, :] = 255
+    assert detect_source(glare, camera).reason == BLOB_TOO_LARGE
+    # a close source, a disc of radius 25 px (0.6 % of the image), is still one
+    near = render_frame(0.2, camera, rng, radius=25.0)
+    assert _err_deg(detect_source(near, camera).azimuth, 0.2) < 0.1
+    assert detect_source(near, camera, max_area_fraction=0.001).reason == BLOB_TOO_LARGE
+    with pytest.raises(InputError, match="max_area_fraction"):
+        VisionSettings(max_area_fraction=0.0)
+
+
 @pytest.mark.parametrize("data, why", [
     (b"", "magic"),
     (b"RLCF\x00\x00\xff\xff{}", "header length"),
@@ -117,9 +141,9 @@ def test_vision_bridge_over_zenoh(zenoh_pair):
     sub = zenoh_pair.b.declare_subscriber(keys.bearing("robustloc", 1), on_bearing)
     dsub = zenoh_pair.b.declare_subscriber(keys.diagnostics("robustloc"),
                                            lambda s: diags.append(Diagnostics.from_bytes(s.payload.to_bytes())))
-    settings = VisionSettings(diagnostics_interval=0.0, to_world=True, queue_size=8)   # the burst of 5 fits
+    settings = VisionSettings(diagnostics_interval=0.0, to_world=True, queue_size=8)   # the burst of 6 fits
     with VisionBridge(zenoh_pair.a, 1, settings=settings) as bridge:
-        # BLOCK: five ~100 kB frames in a burst must not be dropped by Zenoh's congestion control
+        # BLOCK: six ~100 kB frames in a burst must not be dropped by Zenoh's congestion control
         pub = zenoh_pair.b.declare_publisher(keys.camera("robustloc", 1),
                                              congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_until(lambda: pub.matching_status.matching, 5.0)
@@ -128,6 +152,7 @@ def test_vision_bridge_over_zenoh(zenoh_pair):
         pub.put(encode_frame(render_frame(0.1, EQUI, rng, distractor=True), FrameMeta(2.0, 1, EQUI)))
         pub.put(b"junk")
         pub.put(encode_frame(render_frame(0.1, EQUI, rng), FrameMeta(3.0, 2, EQUI)))
+        pub.put(encode_frame(np.full((480, 640), 255, np.uint8), FrameMeta(3.5, 1, EQUI)))   # saturated
         frame = render_frame(0.3, EQUI, rng)
         pub.put(encode_frame(frame, FrameMeta(time=4.0, vehicle=1, camera=EQUI, frame="body", heading=1.0, seq=9)))
         assert got.wait(10.0)
@@ -139,13 +164,13 @@ def test_vision_bridge_over_zenoh(zenoh_pair):
     assert b.vehicle == 1 and b.time == 4.0 and b.seq == 9 and b.sensor == "camera"
     assert b.frame == "world" and _err_deg(b.azimuth, 1.3) < 0.1  # body 0.3 rad + heading 1.0 rad
     assert b.sigma == pytest.approx(0.5 * 2 * math.pi / 640)
-    assert counters["frames"] == 5 and counters["bearings"] == 1
+    assert counters["frames"] == 6 and counters["bearings"] == 1 and counters["blob_too_large"] == 1
     assert counters["no_blob"] == 1 and counters["several_blobs"] == 1
     assert counters["bad_frame"] == 1 and counters["wrong_vehicle"] == 1
     # on close the bridge publishes its diagnostics
     assert wait_until(lambda: diags, 5.0)
     reasons = [r.reason for r in diags[-1].last_rejections]
-    assert reasons == ["no_blob", "several_blobs", "bad_frame", "wrong_vehicle"]
+    assert reasons == ["no_blob", "several_blobs", "bad_frame", "wrong_vehicle", "blob_too_large"]
     assert diags[-1].component == "vision-bridge/1"
     sub.undeclare()
     dsub.undeclare()
