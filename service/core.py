@@ -489,11 +489,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                 continue
             if vs.report_gate is not None:
                 # after an outage, its reported destination before any target (_send_target): no
-                # arrival or bearing timeout meanwhile; when the wait ends without a report, as before it
-                if now < vs.report_gate:
+                # arrival or bearing timeout meanwhile; when the wait ends without a report,
+                # report_wait_over decides
+                if now < vs.report_gate or not self.report_wait_over(vs):
                     continue
-                vs.report_gate = None
-                self.counters["vehicle.no_target_report"] += 1
                 if vs.resume_pending:
                     vs.resume_pending = False
                     self._resume_vehicle(vs, now)

@@ -229,6 +229,12 @@ class VehicleState:
     #: service did not send is an operator's "fly to here" made meanwhile, which a target
     #: sent first would overwrite unseen; None: no wait
     report_gate: float | None = None
+    #: wall s of the vehicle's latest reported destination (POSITION_TARGET_*), None: none since
+    #: the service heard it (its SRn_EXT_STAT may be 0)
+    report_wall: float | None = None
+    #: the vehicle had reported a destination before the outage the gate waits after: it streams
+    #: them, so none at all once it is back means it has none (its GUIDED was entered again)
+    gate_expects_report: bool = False
     mission_requests: dict = field(default_factory=dict)   # system -> wall of the vehicle's last MISSION_REQUEST to it
     steps: int = 0
     last_bearing_time: float = -math.inf
@@ -481,7 +487,10 @@ class VehicleControl:
         (at the start, after a resume) whatever the vehicle had, for ``heartbeat_timeout`` s
         after the first was sent. Judged only while the service drives it in GUIDED and has
         sent it a target; a geodetic report waits for the vehicle's EKF origin."""
-        if not self.config.target_reports or not self._watching(vs) or vs.mode != GUIDED or not vs.own_targets:
+        if not self.config.target_reports:
+            return
+        vs.report_wall = now
+        if not self._watching(vs) or vs.mode != GUIDED or not vs.own_targets:
             return
         if rt.geodetic:
             if vs.origin is None:
@@ -506,6 +515,23 @@ class VehicleControl:
         ox, oy = vs.own_targets[-1]
         self._taken_by_station(vs, f"it reports a guided target ({x:.2f}, {y:.2f}) m the service did not send "
                                    f"(its own: ({ox:.2f}, {oy:.2f}) m)")
+
+    def report_wait_over(self, vs: VehicleState) -> bool:
+        """The wait after an outage for the vehicle's reported destination ended without one
+        placed. No report at all from a vehicle that reported its destination before the
+        outage: Rover enters GUIDED stopped, with no destination to report, so its GUIDED was
+        entered again while the service did not hear it (a ground station's MANUAL, then
+        GUIDED): its operator's, as that mode change would have been. Otherwise (its
+        SRn_EXT_STAT 0, no origin to place it) as before. True: the service may drive it on."""
+        vs.report_gate = None
+        if vs.gate_expects_report and (vs.report_wall is None or vs.back_wall is None
+                                       or vs.report_wall < vs.back_wall):
+            self.counters["vehicle.destination_cleared"] += 1
+            self._taken_by_station(vs, "it reports no destination since its link came back, having reported one "
+                                       "before: its GUIDED was entered again (a mode change) while its link was lost")
+            return False
+        self.counters["vehicle.no_target_report"] += 1
+        return True
 
     def _taken_by_station(self, vs: VehicleState, reason: str) -> None:
         """Another ground station drove ``vs``: paused by its operator, if the service drives it."""
@@ -623,6 +649,7 @@ class VehicleControl:
                 if self.config.target_reports and vs.own_targets and vs.mode == GUIDED and vs.armed:
                     # its destination may be an operator's now: seen before any target is sent
                     vs.report_gate = now + self.config.heartbeat_timeout
+                    vs.gate_expects_report = vs.report_wall is not None
                     self.counters["vehicle.target_report_awaited"] += 1
                     if vs.origin is None:   # a geodetic report is placed through its EKF origin: ask now
                         vs.origin_wall = now - self.config.command_retry
@@ -992,8 +1019,8 @@ class VehicleControl:
                 # tried again on its next telemetry sample, or when the wait ends (tick)
                 vs.resume_pending = True
                 return
-            vs.report_gate = None   # no report came (its SRn_EXT_STAT 0, or no origin): as before
-            self.counters["vehicle.no_target_report"] += 1
+            if not self.report_wait_over(vs):
+                return
         x, y = vs.target
         vs.target_wall = now
         self.counters["command.target_resent" if resend else "command.target"] += 1

@@ -17,6 +17,8 @@ import time
 
 import pytest
 import zenoh
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from conftest import free_port, query_json, wait_until, zenoh_config
 from robustloc.bridges import keys
@@ -24,7 +26,7 @@ from robustloc.bridges.mavlink_link import new_mavlink
 from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
-from robustloc.sim.ardupilot import GUIDED, HOLD
+from robustloc.sim.ardupilot import GUIDED, HOLD, MANUAL
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
@@ -127,7 +129,8 @@ class TcpProxy:
 class LinkRig:
     """Service on session a (listens), SITL on session b (connects through the proxy)."""
 
-    def __init__(self, tmp_path, steps: int, sitl_params=(), **cfg) -> None:
+    def __init__(self, tmp_path, steps: int, sitl_params=(), lockstep: bool = True, udp: tuple[str, ...] = (),
+                 **cfg) -> None:
         self.endpoint_port = free_port()
         self.a = zenoh.open(zenoh_config(listen=(f"tcp/127.0.0.1:{self.endpoint_port}",)))
         self.proxy = TcpProxy(self.endpoint_port)
@@ -137,8 +140,8 @@ class LinkRig:
         assert wait_until(lambda: list(self.b.info.peers_zid()), 10)
         self.config = ServiceConfig(vehicles=(1,), max_steps=steps, candidates=72,
                                     journal=str(tmp_path / "journal.db"), **cfg)
-        self.sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=4, lockstep=True, params=tuple(sitl_params)),
-                                session=self.b)
+        self.sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=4, lockstep=lockstep, params=tuple(sitl_params),
+                                                  udp=udp), session=self.b)
         self.targets: list[float] = []   # wall time of each SET_POSITION_TARGET the service put out
         self._parser = new_mavlink(0, 0)
         self._sub = self.a.declare_subscriber(keys.mavlink_in("robustloc", 1), self._on_in)
@@ -264,3 +267,53 @@ def test_sitl_zenoh_peer_closed_and_reopened_link_recovers_without_service_resta
         bearings = [(e.payload["time"], e.payload["azimuth"]) for e in j.events(("bearing",))]
     arrivals = [r for r in rig.truth if "bearing" in r]   # the arming look and each arrival
     assert len(bearings) == len(set(bearings)) == len(arrivals)   # none lost, none twice
+
+
+def _station_says(station, command: int, *params: float) -> None:
+    """A ground station's COMMAND_LONG to the rover over its own UDP link, until accepted."""
+    args = list(params) + [0.0] * (7 - len(params))
+    for _ in range(5):
+        station.mav.command_long_send(1, 1, command, 0, *args)
+        ack = station.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
+        if ack is not None and ack.command == command and ack.result == mavlink2.MAV_RESULT_ACCEPTED:
+            return
+    raise AssertionError(f"the rover did not accept command {command}")
+
+
+def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is_back(tmp_path):
+    """The service's link to the rover is cut; meanwhile a ground station on the rover's own
+    UDP link switches it to MANUAL and back to GUIDED (unheard by the service). Back, the
+    rover is GUIDED and armed as the service left it, but Rover enters GUIDED stopped, with no
+    destination: the rover, which reported the service's destination before, reports none,
+    so the service takes it for its operator's and sends it nothing (it used to drive it on)."""
+    udp = free_port("udp")
+    rig = LinkRig(tmp_path, 0, lockstep=False, udp=(f"udpout:127.0.0.1:{udp}",))
+    station = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp}", source_system=255, source_component=190)
+    try:
+        with Service(rig.config, session=rig.a) as svc:
+            rig.sitl.start()
+            assert station.wait_heartbeat(timeout=10)
+            vs = svc.core.vehicles[1]
+            assert wait_until(lambda: vs.steps >= 3 and svc.core.counters["mavlink.POSITION_TARGET_GLOBAL_INT"] > 0, 30), vs.to_dict(0.0)
+            rig.proxy.cut()
+            assert wait_until(lambda: vs.link == "lost", 25)
+            _station_says(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
+            _station_says(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+            rover = rig.sitl.state()
+            assert rover.mode == GUIDED and rover.armed
+            sent = len(rig.targets)
+            rig.proxy.reopen()
+            assert wait_until(lambda: vs.control == "paused-by-operator", 30), (vs.to_dict(0.0), svc.core.counters)
+            assert "reports no destination" in vs.control_reason, vs.control_reason
+            legs, t0 = rig.sitl.state().legs_completed, time.monotonic()
+            while time.monotonic() - t0 < 3.0:   # the operator's GUIDED stands: nothing from the service
+                rover = rig.sitl.state()
+                assert (rover.mode, rover.armed, rover.legs_completed, rover.moving) == (GUIDED, True, legs, False)
+                assert len(rig.targets) == sent
+                time.sleep(0.05)
+            health = query_json(rig.b, keys.service_queryable("robustloc", "health"))
+            assert health["vehicles_paused_by_operator"] == [1]
+            assert svc.core.counters["vehicle.destination_cleared"] == 1
+    finally:
+        station.close()
+        rig.close()

@@ -395,6 +395,38 @@ def test_after_a_lost_link_the_service_drives_on_once_its_own_destination_is_rep
         rig.journal.close()
 
 
+@pytest.mark.parametrize("after", ["none", "its own"])
+def test_a_vehicle_that_reported_its_destination_and_reports_none_after_a_lost_link_is_its_operators(
+        tmp_path, after):
+    """Rover enters GUIDED stopped, with no destination to report: a vehicle that streamed
+    its destination before its link was lost and reports none once it is back had its GUIDED
+    entered again meanwhile (a ground station's MANUAL, then GUIDED, unheard): paused by its
+    operator, no target sent. One that reports the service's destination goes on."""
+    rig = _driven(tmp_path)
+    try:
+        vs = rig.core.vehicles[1]
+        rig.report(1)   # it streams its destination (SRn_EXT_STAT > 0)
+        assert vs.control == "service"
+        _lose_link(rig)
+        sent = _targets(rig)
+        _heard(rig, 1, GUIDED, True, seconds=1.0)
+        assert vs.report_gate is not None
+        if after == "its own":
+            rig.report(1)
+        _heard(rig, 1, GUIDED, True, seconds=rig.config.heartbeat_timeout + 1.0)
+        if after == "none":
+            assert vs.control == "paused-by-operator" and "reports no destination" in vs.control_reason, \
+                vs.control_reason
+            assert _targets(rig) == sent and rig.core.counters["vehicle.destination_cleared"] == 1
+            assert rig.core.health(worker_alive=True)["vehicles_paused_by_operator"] == [1]
+        else:
+            assert vs.control == "service" and rig.core.counters["vehicle.destination_cleared"] == 0
+            rig.step(1)
+            assert _targets(rig) > sent
+    finally:
+        rig.journal.close()
+
+
 @pytest.mark.parametrize("command,cfg", [("pause", {}), ("stop", {"on_complete": "none"})])
 def test_a_mission_paused_or_stopped_while_targets_await_the_report_sends_none(tmp_path, command, cfg):
     """The wait for the report ends (no report) while the mission is paused or stopped (left
