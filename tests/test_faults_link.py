@@ -294,7 +294,9 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
             rig.sitl.start()
             assert station.wait_heartbeat(timeout=10)
             vs = svc.core.vehicles[1]
-            assert wait_until(lambda: vs.steps >= 3 and svc.core.counters["mavlink.POSITION_TARGET_GLOBAL_INT"] > 0, 30), vs.to_dict(0.0)
+            # driven, and its destination reported (the SITL's SRn_EXT_STAT stream)
+            assert wait_until(lambda: vs.steps >= 3 and svc.core.counters["mavlink.POSITION_TARGET_GLOBAL_INT"] > 0,
+                              30), vs.to_dict(0.0)
             rig.proxy.cut()
             assert wait_until(lambda: vs.link == "lost", 25)
             _station_says(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
