@@ -87,6 +87,11 @@ MAX_COORDINATE = 1e7    # m: |x|, |y| of LOCAL_POSITION_NED beyond this are impl
 MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (while the link is up)
 REBOOT_CONFIRM = 2.0    # s wall of telemetry only behind the newest sample before it counts as a reboot
 REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered burst is neither)
+#: telemetry that falls behind its newest sample and then goes on in order this many times within
+#: TWO_CLOCKS_WINDOW s of wall time comes from two clocks on one vehicle key: two autopilots with
+#: one SYSID_THISMAV (a live stream is never reordered so; a re-delivered burst falls behind once)
+TWO_CLOCKS_TIMES = 3
+TWO_CLOCKS_WINDOW = 10.0
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
@@ -245,6 +250,9 @@ class VehicleState:
     back_since: float | None = None  # wall of the first of the samples on a restarted clock
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
+    #: wall s of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
+    interleaved: deque = field(default_factory=lambda: deque(maxlen=TWO_CLOCKS_TIMES))
+    two_clocks_wall: float | None = None   # wall s its telemetry was last seen on two clocks
     suspect: list = field(default_factory=list)   # Bearings that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
@@ -717,6 +725,8 @@ class VehicleControl:
             self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED time {t:.3f} s jumps "
                                    f"{t - vs.telemetry_time:.0f} s ahead")
             return
+        if vs.back_since is not None:
+            self._went_on_after_falling_behind(vs, now)
         vs.back_since, vs.back_count = None, 0
         vs.telemetry.append((t, x, y))
         if vs.suspect:   # the clock went on after all: check them as they came
@@ -750,6 +760,21 @@ class VehicleControl:
             vs.resume_pending = False
             self._resume_vehicle(vs, now)
         self._release_held(vs, now)
+
+    def _went_on_after_falling_behind(self, vs: VehicleState, now: float) -> None:
+        """Its telemetry is in order again after samples behind the newest. Again and again
+        (TWO_CLOCKS_TIMES within TWO_CLOCKS_WINDOW s) it is two clocks on one key: a second
+        autopilot with the same SYSID_THISMAV, whose heartbeats (MANUAL, disarmed) also pause
+        the vehicle by its operator. Health names it while it lasts (warned and counted once
+        an episode)."""
+        vs.interleaved.append(now)
+        if len(vs.interleaved) < TWO_CLOCKS_TIMES or now - vs.interleaved[0] > TWO_CLOCKS_WINDOW:
+            return
+        if vs.two_clocks_wall is None or now - vs.two_clocks_wall > TWO_CLOCKS_WINDOW:
+            self.counters["vehicle.two_clocks"] += 1
+            log.warning("vehicle %d: its telemetry comes on two clocks: two autopilots with SYSID_THISMAV %d?",
+                        vs.vehicle, vs.vehicle)
+        vs.two_clocks_wall = now
 
     def _register_without_heading(self, vs: VehicleState, now: float) -> None:
         """No ATTITUDE ATTITUDE_GRACE s of the vehicle's clock after its first position (or

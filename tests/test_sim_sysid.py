@@ -6,9 +6,10 @@ Real SITL, pymavlink over a real UDP socket; the service over real Zenoh."""
 
 from __future__ import annotations
 
-from conftest import free_port, open_zenoh_pair, wait_until
+from conftest import free_port, open_zenoh_pair, wait_until, zenoh_config
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
+import zenoh
 
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
@@ -73,3 +74,31 @@ def test_a_rover_whose_sysid_is_not_its_keys_is_named_by_the_waiting_service(tmp
     finally:
         pair.b.close()
         pair.a.close()
+
+
+def test_two_rovers_with_one_system_id_are_named_in_health_not_only_taken_for_an_operator(tmp_path):
+    """A second SITL booted as vehicle 1 (a vehicle id collision: two autopilots with one
+    SYSID_THISMAV) beside the one the service drives: its heartbeats (MANUAL, disarmed) pause
+    vehicle 1 by its operator, which is safe, but health said "ok". Its telemetry on a clock of
+    its own, interleaved with the first's, now makes health degraded, naming the collision."""
+    pair = open_zenoh_pair()
+    third = zenoh.open(zenoh_config(connect=(pair.endpoint,)))
+    config = ServiceConfig(vehicles=(1,), max_steps=0, candidates=36, journal=str(tmp_path / "j.db"))
+    first = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=5, lockstep=False), session=pair.b)
+    second = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=6, lockstep=False), session=third)
+    try:
+        with Service(config, session=pair.a) as svc, first:
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 2, 30)
+            assert svc.core.health(worker_alive=True)["status"] == "ok"
+            with second:
+                assert wait_until(lambda: any("two clocks" in r for r in
+                                              svc.core.health(worker_alive=True)["reasons"]), 20), \
+                    svc.core.health(worker_alive=True)
+                health = svc.core.health(worker_alive=True)
+                assert health["status"] == "degraded" and health["vehicles_paused_by_operator"] == [1]
+                assert svc.core.counters["vehicle.two_clocks"] == 1
+                assert svc.core.vehicles[1].link != "rebooted"
+    finally:
+        third.close()
+        pair.a.close()
+        pair.b.close()
