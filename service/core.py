@@ -489,7 +489,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                 continue
             if vs.report_gate is not None:
                 # after an outage, its reported destination before any target (_send_target): no
-                # arrival or bearing timeout meanwhile; when the wait ends without a report, as before it
+                # arrival or bearing timeout meanwhile; when the wait ends without a report, _report_gate_open decides
                 if not self._report_gate_open(vs, now):
                     continue
                 if vs.resume_pending:

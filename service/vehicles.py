@@ -89,6 +89,11 @@ MAX_COORDINATE = 1e7    # m: |x|, |y| of LOCAL_POSITION_NED beyond this are impl
 MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (while the link is up)
 REBOOT_CONFIRM = 2.0    # s wall of telemetry only behind the newest sample before it counts as a reboot
 REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered burst is neither)
+#: telemetry that falls behind its newest sample and then goes on in order this many times within
+#: TWO_CLOCKS_WINDOW s of wall time comes from two clocks on one vehicle key: two autopilots with
+#: one SYSID_THISMAV (a live stream is never reordered so; a re-delivered burst falls behind once)
+TWO_CLOCKS_TIMES = 3
+TWO_CLOCKS_WINDOW = 10.0
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
@@ -232,6 +237,12 @@ class VehicleState:
     #: service did not send is an operator's "fly to here" made meanwhile, which a target
     #: sent first would overwrite unseen; None: no wait
     report_gate: float | None = None
+    #: wall s of the vehicle's latest reported destination (POSITION_TARGET_*), None: none since
+    #: the service heard it (its SRn_EXT_STAT may be 0)
+    report_wall: float | None = None
+    #: the vehicle had reported a destination before the outage the gate waits after: it streams
+    #: them, so none at all once it is back means it has none (its GUIDED was entered again)
+    gate_expects_report: bool = False
     mission_requests: dict = field(default_factory=dict)   # system -> wall of the vehicle's last MISSION_REQUEST to it
     steps: int = 0
     last_bearing_time: float = -math.inf
@@ -244,6 +255,9 @@ class VehicleState:
     back_since: float | None = None  # wall of the first of the samples on a restarted clock
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
+    #: wall s of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
+    interleaved: deque = field(default_factory=lambda: deque(maxlen=TWO_CLOCKS_TIMES))
+    two_clocks_wall: float | None = None   # wall s its telemetry was last seen on two clocks
     suspect: list = field(default_factory=list)   # Bearings that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
@@ -486,7 +500,10 @@ class VehicleControl:
         (at the start, after a resume) whatever the vehicle had, for ``heartbeat_timeout`` s
         after the first was sent. Judged only while the service drives it in GUIDED and has
         sent it a target; a geodetic report waits for the vehicle's EKF origin."""
-        if not self.config.target_reports or not self._watching(vs) or vs.mode != GUIDED or not vs.own_targets:
+        if not self.config.target_reports:
+            return
+        vs.report_wall = now
+        if not self._watching(vs) or vs.mode != GUIDED or not vs.own_targets:
             return
         if rt.geodetic:
             if vs.origin is None:
@@ -627,6 +644,7 @@ class VehicleControl:
                 if self.config.target_reports and vs.own_targets and vs.mode == GUIDED and vs.armed:
                     # its destination may be an operator's now: seen before any target is sent
                     vs.report_gate = now + self.config.heartbeat_timeout
+                    vs.gate_expects_report = vs.report_wall is not None
                     self.counters["vehicle.target_report_awaited"] += 1
                     if vs.origin is None:   # a geodetic report is placed through its EKF origin: ask now
                         vs.origin_wall = now - self.config.command_retry
@@ -697,6 +715,8 @@ class VehicleControl:
             self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED time {t:.3f} s jumps "
                                    f"{t - vs.telemetry_time:.0f} s ahead")
             return
+        if vs.back_since is not None:
+            self._went_on_after_falling_behind(vs, now)
         vs.back_since, vs.back_count = None, 0
         vs.telemetry.append((t, x, y))
         if vs.suspect:   # the clock went on after all: check them as they came
@@ -728,6 +748,21 @@ class VehicleControl:
                 vs.plan_time = None
         self._retry_withheld(vs, now)
         self._release_held(vs, now)
+
+    def _went_on_after_falling_behind(self, vs: VehicleState, now: float) -> None:
+        """Its telemetry is in order again after samples behind the newest. Again and again
+        (TWO_CLOCKS_TIMES within TWO_CLOCKS_WINDOW s) it is two clocks on one key: a second
+        autopilot with the same SYSID_THISMAV, whose heartbeats (MANUAL, disarmed) also pause
+        the vehicle by its operator. Health names it while it lasts (warned and counted once
+        an episode)."""
+        vs.interleaved.append(now)
+        if len(vs.interleaved) < TWO_CLOCKS_TIMES or now - vs.interleaved[0] > TWO_CLOCKS_WINDOW:
+            return
+        if vs.two_clocks_wall is None or now - vs.two_clocks_wall > TWO_CLOCKS_WINDOW:
+            self.counters["vehicle.two_clocks"] += 1
+            log.warning("vehicle %d: its telemetry comes on two clocks: two autopilots with SYSID_THISMAV %d?",
+                        vs.vehicle, vs.vehicle)
+        vs.two_clocks_wall = now
 
     def _register_without_heading(self, vs: VehicleState, now: float) -> None:
         """No ATTITUDE ATTITUDE_GRACE s of the vehicle's clock after its first position (or
@@ -823,13 +858,26 @@ class VehicleControl:
     def _report_gate_open(self, vs: VehicleState, now: float) -> bool:
         """No wait for the vehicle's reported destination (:attr:`VehicleState.report_gate`)
         holds its targets back: none was set, or its time ran out without the report (then
-        it is cleared and counted, and targets go as before it)."""
+        it is cleared and counted, and targets go as before it). False also when no report
+        at all came from a vehicle that reported one before the outage: then it is its
+        operator's (``vehicle.destination_cleared``)."""
         if vs.report_gate is None:
             return True
         if now < vs.report_gate:
             return False
-        vs.report_gate = None   # no report came (its SRn_EXT_STAT 0, or no origin)
-        self.counters["vehicle.no_target_report"] += 1
+        vs.report_gate = None
+        if vs.gate_expects_report and (vs.report_wall is None or vs.back_wall is None
+                                       or vs.report_wall < vs.back_wall):
+            # no report at all from a vehicle that reported its destination before the outage:
+            # Rover enters GUIDED stopped, with no destination to report, so its GUIDED was
+            # entered again while the service did not hear it (a ground station's MANUAL, then
+            # GUIDED): its operator's, as that mode change would have been
+            self.counters["vehicle.destination_cleared"] += 1
+            vs.resume_pending = False
+            self._taken_by_station(vs, "it reports no destination since its link came back, having reported one "
+                                       "before: its GUIDED was entered again (a mode change) while its link was lost")
+            return False
+        self.counters["vehicle.no_target_report"] += 1   # none came (its SRn_EXT_STAT 0, or no origin)
         return True
 
     def _retry_withheld(self, vs: VehicleState, now: float) -> None:
@@ -1014,8 +1062,9 @@ class VehicleControl:
         if vs.link != Link.READY or vs.control != Control.SERVICE or self.mission != Mission.RUNNING:
             return
         if not self._report_gate_open(vs, now):
-            # after an outage: its reported destination first (:meth:`_on_reported_target`)
-            vs.resume_pending = True   # :meth:`_retry_withheld`
+            if vs.report_gate is not None:
+                # after an outage: its reported destination first (:meth:`_on_reported_target`)
+                vs.resume_pending = True   # :meth:`_retry_withheld`
             return
         x, y = vs.target
         vs.target_wall = now
