@@ -44,6 +44,10 @@ def test_a_second_service_on_the_prefix_is_refused_before_it_writes(tmp_path):
     pair = open_zenoh_pair()
     try:
         with Service(_config(tmp_path, "a.db"), session=pair.a):
+            # the first service runs, and its token has reached the second's session (a token
+            # declared a moment before is not yet known there: that race is the next test's)
+            token = f"{keys.liveliness_service('robustloc')}/**"
+            assert wait_until(lambda: list(pair.b.liveliness().get(token, timeout=1.0)), 20.0)
             with pytest.raises(ConfigError, match="another robustloc service runs on prefix robustloc"):
                 Service(_config(tmp_path, "b.db"), session=pair.b).start()
             assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("b.db")) == []
