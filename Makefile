@@ -28,8 +28,11 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/robustloc demo --out out/demo
 
+# the suite on JOBS pytest-xdist workers, each test file on one worker (its fixtures and order
+# kept); most tests wait on real sockets and clocks, so two workers halve it even on two cores
+JOBS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q -x --durations=15
+	$(PY) -m pytest -q -x -n $(JOBS) --dist loadfile --durations=15
 
 # the fault tests under CPU load: HOGS busy processes beside them, RUNS times in a row
 HOGS ?= 2

@@ -68,11 +68,22 @@ def pipe_so_far(pipe) -> str:
 
 
 def query_json(session: zenoh.Session, key: str, payload: dict | None = None, timeout: float = 5.0) -> dict:
-    """The first reply of a Zenoh get on ``key`` (with a JSON ``payload``), decoded from JSON."""
+    """The first reply of a Zenoh get on ``key`` (with a JSON ``payload``), decoded from JSON.
+
+    A get that reaches no queryable ends at once with no reply (the session has not yet
+    learnt of a service started a moment before, as ``robustloc client`` also meets): it is
+    sent again, for up to REACH_TIMEOUT s. A get that reached the service is never repeated
+    (a command must not be given twice)."""
     kwargs = {} if payload is None else {"payload": json.dumps(payload).encode()}
-    replies = list(session.get(key, timeout=timeout, **kwargs))
+    deadline = time.monotonic() + max(timeout, REACH_TIMEOUT)
+    while not (replies := list(session.get(key, timeout=timeout, **kwargs))) and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert replies, f"no reply on {key}"
     return json.loads(replies[0].ok.payload.to_bytes())
+
+
+#: s a test's get is sent again while it reaches no queryable (query_json)
+REACH_TIMEOUT = 20.0
 
 
 def wait_service_reachable(session: zenoh.Session, prefix: str = "robustloc", timeout: float = 30.0) -> None:
