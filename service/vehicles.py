@@ -235,7 +235,8 @@ class VehicleState:
     #: wall s until which no target is sent, waiting for the vehicle to report its destination
     #: (after an outage: its link lost, or the service down, in GUIDED the whole time): one the
     #: service did not send is an operator's "fly to here" made meanwhile, which a target
-    #: sent first would overwrite unseen; None: no wait
+    #: sent first would overwrite unseen; None: no wait (also once the vehicle leaves GUIDED/armed
+    #: or is its operator's: its next GUIDED is judged by that mode change)
     report_gate: float | None = None
     #: wall s of the vehicle's latest reported destination (POSITION_TARGET_*), None: none since
     #: the service heard it (its SRn_EXT_STAT may be 0)
@@ -607,6 +608,11 @@ class VehicleControl:
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed
+        if vs.report_gate is not None and not guided:
+            # out of GUIDED/armed, the wait for its reported destination has nothing left to
+            # tell: the next GUIDED is judged by its mode change (the service's own or an
+            # operator's), and Rover enters GUIDED with no destination to report
+            vs.report_gate = None
         # the change the service commanded itself (a stop's HOLD, a hold for bearings): only
         # the part it commanded (a HOLD is its own, a disarm with it is not)
         own_mode, own_disarm = False, False
@@ -641,7 +647,7 @@ class VehicleControl:
             vs.link = Link.CONFIGURING
             if back or restored:   # the service's link to it was down: lost, or the service was
                 vs.back_wall, vs.back_after_restart = now, restored
-                if self.config.target_reports and vs.own_targets and vs.mode == GUIDED and vs.armed:
+                if self.config.target_reports and vs.own_targets and guided and vs.control == Control.SERVICE:
                     # its destination may be an operator's now: seen before any target is sent
                     vs.report_gate = now + self.config.heartbeat_timeout
                     vs.gate_expects_report = vs.report_wall is not None
@@ -1034,6 +1040,7 @@ class VehicleControl:
 
     def _operator_takeover(self, vs: VehicleState, reason: str) -> None:
         """A ground station took ``vs`` over: stop commanding it at once (journaled)."""
+        vs.report_gate = None   # an operator's: nothing to wait for (a resume of it is a human's word)
         if vs.control == Control.OPERATOR:
             return
         vs.control, vs.control_reason = Control.OPERATOR, reason
@@ -1048,6 +1055,7 @@ class VehicleControl:
         """Hand ``vs`` back to the service (an explicit resume): journaled, then configure."""
         vs.control, vs.control_reason = Control.SERVICE, ""
         vs.forget_targets()   # the operator's destination stands until the service's next target
+        vs.report_gate = None   # a human handed it back: no wait from before overrules that
         self.counters["vehicle.resumed"] += 1
         self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": reason},
                             vehicle=vs.vehicle)
@@ -1067,7 +1075,7 @@ class VehicleControl:
                 vs.resume_pending = True   # :meth:`_retry_withheld`
             return
         x, y = vs.target
-        vs.target_wall = now
+        vs.target_wall, vs.resume_pending = now, False   # nothing left for later (_retry_withheld)
         self.counters["command.target_resent" if resend else "command.target"] += 1
         stamp = int(1000 * (vs.telemetry_time if vs.telemetry else 0.0))
         vs.expect_target(x, y, now)

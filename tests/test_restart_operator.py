@@ -452,6 +452,64 @@ def test_a_vehicle_that_reported_its_destination_and_reports_none_after_a_lost_l
         rig.journal.close()
 
 
+@pytest.mark.parametrize("meanwhile", ["an operator took it", "the mission stopped"])
+def test_the_wait_for_a_report_ends_when_the_vehicle_leaves_guided_and_a_resume_drives_it(tmp_path, meanwhile):
+    """Back from a lost link, the vehicle awaits its report; before one comes it leaves
+    GUIDED (a pilot's MANUAL, or the service's own HOLD at a stop). A resume later hands it
+    back, and the service's own GUIDED (Rover: stopped, no destination to report) is
+    followed by its target: the wait from before the resume decides nothing, in particular
+    it does not pause the vehicle as its operator's against the human's resume."""
+    rig = _driven(tmp_path)
+    try:
+        vs = rig.core.vehicles[1]
+        x, y = rig.pos[1]
+        rig.pos[1] = (x - 3.0, y)   # on its way: not yet at its target
+        rig.report(1)   # it streams its destination (SRn_EXT_STAT > 0)
+        _lose_link(rig)
+        rig.heartbeat(1, GUIDED, True)   # back: its destination first
+        assert vs.report_gate is not None and vs.gate_expects_report
+        if meanwhile == "an operator took it":
+            _heard(rig, 1, MANUAL, True, seconds=1.0)
+            assert vs.control == "paused-by-operator"
+            _heard(rig, 1, MANUAL, True, seconds=rig.config.heartbeat_timeout + 2.0)
+            assert rig.core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
+            _heard(rig, 1, MANUAL, True, seconds=1.0)
+        else:
+            assert rig.core.request("mission", b'{"command": "stop"}')["ok"]
+            _heard(rig, 1, HOLD, True, seconds=rig.config.heartbeat_timeout + 2.0)   # in HOLD: no report
+            assert rig.core.request("mission", b'{"command": "start"}')["ok"]
+            _heard(rig, 1, HOLD, True, seconds=1.5)
+        assert _modes_sent(rig, 1)[-1] == SET_GUIDED
+        sent = _targets(rig)
+        _heard(rig, 1, GUIDED, True, seconds=1.0)   # its own GUIDED shows
+        assert vs.control == "service", vs.control_reason
+        assert rig.core.counters["vehicle.destination_cleared"] == 0 and _targets(rig) == sent + 1
+    finally:
+        rig.journal.close()
+
+
+def test_a_target_withheld_by_the_wait_goes_once_when_the_mission_resumes(tmp_path):
+    """The wait for the report ends while the mission is paused; the resume sends the
+    withheld target, and the next telemetry sample sends it no second time."""
+    rig = _driven(tmp_path)
+    try:
+        vs = rig.core.vehicles[1]
+        x, y = rig.pos[1]
+        rig.pos[1] = (x - 3.0, y)   # on its way: not yet at its target
+        _lose_link(rig)   # (it never reported its destination: SRn_EXT_STAT 0)
+        _heard(rig, 1, GUIDED, True, seconds=1.0)
+        assert vs.report_gate is not None and vs.resume_pending
+        rig.core.mission_command("pause")
+        _heard(rig, 1, GUIDED, True, seconds=rig.config.heartbeat_timeout + 1.0)
+        sent, resent = _targets(rig), rig.core.counters["command.target_resent"]
+        rig.core.mission_command("resume")
+        _heard(rig, 1, GUIDED, True, seconds=2.0)
+        assert _targets(rig) == sent + 1 and rig.core.counters["command.target_resent"] == resent + 1
+        assert not vs.resume_pending
+    finally:
+        rig.journal.close()
+
+
 @pytest.mark.parametrize("command,cfg", [("pause", {}), ("stop", {"on_complete": "none"})])
 def test_a_mission_paused_or_stopped_while_targets_await_the_report_sends_none(tmp_path, command, cfg):
     """The wait for the report ends (no report) while the mission is paused or stopped (left
