@@ -175,10 +175,11 @@ class ServiceApi:
         refused while the mission is not running, which ``resume`` or ``start`` does. A resume
         without a vehicle leaves operators' vehicles alone. A command whose state the mission
         is already in (a pause of a paused one, a stop of a stopped or completed one, a start
-        or resume of a running one) changes and journals nothing: the status, with ``note``
-        ``"already <state>"``."""
+        or resume of a running one that has no vehicle held for want of bearings) changes and
+        journals nothing: the status, with ``note`` ``"already <state>"``."""
         now = self.clock()
         was = self.mission
+        unheld = 0   # vehicles held for want of bearings a start or resume gave moves again (journaled)
         vs_one = None
         if vehicle is not None:
             vs_one = self.vehicles.get(vehicle)
@@ -206,7 +207,7 @@ class ServiceApi:
             if self.mission != Mission.RUNNING:
                 self._set_mission(Mission.RUNNING, command)
             for vs in self.vehicles.values():
-                self._unhold_on_request(vs, command)
+                unheld += self._unhold_on_request(vs, command)
                 if vs.link == Link.READY:
                     self._resume_vehicle(vs, now)
         elif command == "pause":
@@ -223,7 +224,7 @@ class ServiceApi:
             self.reject("mission", f"unknown mission command {command!r}")
             raise ConfigError(f"unknown mission command {command!r}: use start, pause, resume, stop or status")
         status = self.mission_status()
-        if command in ALREADY.get(was, ()) and vs_one is None:
+        if command in ALREADY.get(was, ()) and vs_one is None and not unheld:
             status["note"] = f"already {was}"
         return status
 
@@ -249,15 +250,17 @@ class ServiceApi:
         if vs.link == Link.READY:
             self._resume_vehicle(vs, now)
 
-    def _unhold_on_request(self, vs: Any, command: str) -> None:
+    def _unhold_on_request(self, vs: Any, command: str) -> bool:
         """A start or resume gives ``vs``, if held for want of bearings, another
         max_moves_without_bearing moves (a sensor that measures only on arrival): journaled,
-        so a restore counts the same."""
+        so a restore counts the same. True if it did."""
         if vs.phase == Phase.NO_BEARINGS and vs.control == Control.SERVICE:
             why = f"{command}: vehicle {vs.vehicle} held for want of bearings may move again"
             self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": why},
                                 vehicle=vs.vehicle)
             self._count_blind_afresh(vs, why)
+            return True
+        return False
 
     def request(self, name: str, payload: bytes) -> dict[str, Any]:
         """Answer a ``config`` or ``mission`` queryable request with a payload (JSON bytes):

@@ -130,8 +130,10 @@ def test_a_resume_gives_a_held_vehicle_its_moves_again_and_a_restore_counts_the_
         assert rig.sent_to(1)[-1] == "COMMAND_LONG" and rig.out.sent[-1][1].param2 == HOLD
         rig.heartbeat(1, mode=HOLD)   # its own HOLD shows: no operator
         assert vs.control == Control.SERVICE
-        assert core.mission_command("resume")["state"] == "running"
+        resumed = core.mission_command("resume")   # of the running mission: not "already running"
+        assert resumed["state"] == "running" and "note" not in resumed, resumed
         assert vs.phase == Phase.IDLE and vs.blind_moves == 0
+        assert core.mission_command("resume")["note"] == "already running"   # nothing held now
         rig.now += 1.1
         core.tick(rig.now)   # configured again
         assert rig.out.sent[-1][1].get_type() == "COMMAND_LONG" and rig.out.sent[-1][1].param2 == GUIDED
