@@ -121,7 +121,7 @@ class BearingIntake:
                 self._refuse_bearing(b.vehicle,
                     f"vehicle {b.vehicle} has no {what} yet ({MAX_EARLY} bearings waiting)")
                 return
-            vs.early.append(b)
+            vs.early.append((b, unix_time))
             self.counters["bearing.before_position" if vs.first_position is None else "bearing.before_heading"] += 1
             return
         self._check_bearing(vs, b, now, unix_time)
@@ -177,7 +177,7 @@ class BearingIntake:
                 self._refuse_bearing(b.vehicle, f"vehicle {b.vehicle}'s telemetry is behind its newest sample "
                                                 f"({MAX_EARLY} bearings waiting)")
                 return
-            vs.suspect.append(b)
+            vs.suspect.append((b, unix_time))
             self.counters["bearing.suspect"] += 1
             return
         if b.time > vs.telemetry_time + 1e-9:

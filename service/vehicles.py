@@ -249,7 +249,9 @@ class VehicleState:
     last_bearing_time: float = -math.inf
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
     plan_time: float | None = None   # vehicle time of a target restored from the journal
-    early: list = field(default_factory=list)   # Bearings received before the first position
+    #: (Bearing, its Unix stamp as sent or None) received before the first position (the stamp: for
+    #: the wording of a refusal, BearingIntake._check_bearing)
+    early: list = field(default_factory=list)
     #: a resume left for later (VehicleControl._retry_withheld): a restored target before live
     #: telemetry, or one the report gate holds back
     resume_pending: bool = False
@@ -259,7 +261,7 @@ class VehicleState:
     #: wall s of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
     interleaved: deque = field(default_factory=lambda: deque(maxlen=TWO_CLOCKS_TIMES))
     two_clocks_wall: float | None = None   # wall s its telemetry was last seen on two clocks
-    suspect: list = field(default_factory=list)   # Bearings that came while the telemetry was behind
+    suspect: list = field(default_factory=list)   # (Bearing, Unix stamp) that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
     _prune_at: int = 4096
@@ -727,8 +729,8 @@ class VehicleControl:
         vs.telemetry.append((t, x, y))
         if vs.suspect:   # the clock went on after all: check them as they came
             suspect, vs.suspect = vs.suspect, []
-            for b in suspect:
-                self._check_bearing(vs, b, now)
+            for b, unix_time in suspect:
+                self._check_bearing(vs, b, now, unix_time)
         if not vs.clock_checked:
             vs.clock_checked = True
             if vs.link == Link.CONFIGURING:
@@ -741,7 +743,7 @@ class VehicleControl:
             # not wait (BearingIntake._admit)
             if vs.first_position is None:
                 vs.first_position, vs.first_position_wall = (t, x, y), now
-            if vs.attitude_seen or any(b.frame == "world" for b in vs.early):
+            if vs.attitude_seen or any(b.frame == "world" for b, _unix in vs.early):
                 self._register_and_release(vs, now)
             elif t - vs.first_position[0] >= ATTITUDE_GRACE:
                 self._register_without_heading(vs, now)
@@ -784,8 +786,8 @@ class VehicleControl:
         bearings that came before it are checked, in the order they came."""
         self._register(vs, *vs.first_position)
         early, vs.early = vs.early, []
-        for b in early:
-            self._check_bearing(vs, b, now)
+        for b, unix_time in early:
+            self._check_bearing(vs, b, now, unix_time)
 
     def _clock_back(self, vs: VehicleState, t: float, now: float) -> None:
         """A telemetry sample behind the newest: reordered, re-delivered (a burst, after a
@@ -818,7 +820,7 @@ class VehicleControl:
         if not stops:
             self.journal.append_many([fact])
         vs.link, vs.target, vs.arrival_time = Link.REBOOTED, None, None
-        for b in [h for _w, h in vs.held] + vs.suspect:
+        for b in [h for _w, h in vs.held] + [s for s, _unix in vs.suspect]:
             self.reject("bearing", f"vehicle {vs.vehicle} rebooted: bearing at {b.time:.3f} s not used", publish=False)
         vs.held, vs.suspect = [], []
         self.reject("vehicle", f"vehicle {vs.vehicle} rebooted (its clock went back from {newest:.1f} s "

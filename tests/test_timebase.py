@@ -162,3 +162,30 @@ def test_a_unix_bearing_from_a_clock_an_hour_off_is_refused_naming_the_sensors_c
         assert core.vehicles[1].bearing_refusal == reason
     finally:
         journal.close()
+
+
+def test_a_unix_bearing_that_waited_for_the_first_position_is_refused_in_the_sensors_terms(tmp_path):
+    """A Unix-stamped bearing that came before the vehicle's first position waits for it
+    (``bearing.before_position``); refused then for its time (the sensor's clock an hour
+    behind), its one line names the Unix stamp it was sent with, as one refused at once does,
+    not the boot time it was mapped to."""
+    from test_policy import Outputs, _mav, _wire
+
+    from robustloc.service.core import ServiceCore
+
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    journal = Journal(config.journal)
+    try:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+        mav = _mav(1)
+        unix = 1.8e9
+        core.handle_mavlink(1, _wire(mav, mav.system_time_encode(int(unix * 1e6), 2000)), 10.0)
+        core.handle_bearing_payload(1, _bearing(unix - 3600.0, "unix"), 10.0)
+        assert core.counters["bearing.before_position"] == 1 and core.counters["rejected.bearing"] == 0
+        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(2000, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
+        reason = core.rejections[-1]["reason"]
+        assert core.counters["rejected.bearing"] == 1
+        assert reason.startswith(f"Unix time {unix - 3600.0:.3f} s predates vehicle 1's first position"), reason
+        assert "synchronised with the autopilot's GPS time" in reason, reason
+    finally:
+        journal.close()
