@@ -93,6 +93,20 @@ def wait_service_reachable(session: zenoh.Session, prefix: str = "robustloc", ti
     assert wait_until(lambda: [r for r in session.get(key, timeout=2.0) if r.ok], timeout), f"no reply on {key}"
 
 
+def station_command(station, command: int, *params: float) -> None:
+    """A ground station's COMMAND_LONG to vehicle 1 over its own link (a pymavlink
+    connection), sent again until the vehicle acknowledges it accepted."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    args = list(params) + [0.0] * (7 - len(params))
+    for _ in range(5):
+        station.mav.command_long_send(1, 1, command, 0, *args)
+        ack = station.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
+        if ack is not None and ack.command == command and ack.result == mavlink2.MAV_RESULT_ACCEPTED:
+            return
+    raise AssertionError(f"the rover did not accept command {command}")
+
+
 def journal_mission_state(journal) -> str | None:
     """The last mission state in a journal file, read-only beside the service writing it."""
     if not os.path.exists(journal):

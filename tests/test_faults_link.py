@@ -20,7 +20,7 @@ import zenoh
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from conftest import free_port, query_json, wait_until, zenoh_config
+from conftest import free_port, query_json, station_command, wait_until, zenoh_config
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import new_mavlink
 from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
@@ -269,17 +269,6 @@ def test_sitl_zenoh_peer_closed_and_reopened_link_recovers_without_service_resta
     assert len(bearings) == len(set(bearings)) == len(arrivals)   # none lost, none twice
 
 
-def _station_says(station, command: int, *params: float) -> None:
-    """A ground station's COMMAND_LONG to the rover over its own UDP link, until accepted."""
-    args = list(params) + [0.0] * (7 - len(params))
-    for _ in range(5):
-        station.mav.command_long_send(1, 1, command, 0, *args)
-        ack = station.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
-        if ack is not None and ack.command == command and ack.result == mavlink2.MAV_RESULT_ACCEPTED:
-            return
-    raise AssertionError(f"the rover did not accept command {command}")
-
-
 def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is_back(tmp_path):
     """The service's link to the rover is cut; meanwhile a ground station on the rover's own
     UDP link switches it to MANUAL and back to GUIDED (unheard by the service). Back, the
@@ -299,8 +288,8 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
                               30), vs.to_dict(0.0)
             rig.proxy.cut()
             assert wait_until(lambda: vs.link == "lost", 25)
-            _station_says(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
-            _station_says(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+            station_command(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
+            station_command(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
             rover = rig.sitl.state()
             assert rover.mode == GUIDED and rover.armed
             sent = len(rig.targets)

@@ -18,8 +18,8 @@ import zenoh
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from conftest import (free_port, journal_event_count, pipe_so_far, query_json, wait_service_reachable, wait_until,
-                      zenoh_config)
+from conftest import (free_port, journal_event_count, pipe_so_far, query_json, station_command,
+                      wait_service_reachable, wait_until, zenoh_config)
 from robustloc.bridges import keys
 from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL
 from robustloc.bridges.mavlink_link import MavlinkLink
@@ -94,21 +94,10 @@ def _rig(tmp_path, sitl_params=(), **service):
         session.close()
 
 
-def _say(station, command: int, *params: float) -> None:
-    """A ground station's COMMAND_LONG to the rover, until the rover acknowledges it accepted."""
-    args = list(params) + [0.0] * (7 - len(params))
-    for _ in range(5):
-        station.mav.command_long_send(1, 1, command, 0, *args)
-        ack = station.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
-        if ack is not None and ack.command == command and ack.result == M.MAV_RESULT_ACCEPTED:
-            return
-    raise AssertionError(f"the rover did not accept command {command}")
-
-
 def _manual_and_disarm(station) -> None:
     """``mode MANUAL``, ``disarm force``, as MAVProxy sends them."""
-    _say(station, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
-    _say(station, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
+    station_command(station, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
+    station_command(station, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
 
 
 def _driven(sitl, serve, steps: int = 3) -> None:
@@ -176,7 +165,7 @@ def test_the_rovers_own_gcs_failsafe_while_the_service_was_down_follows_auto_res
 @pytest.mark.slow
 def test_a_rover_armed_in_manual_before_the_service_starts_is_its_operators(tmp_path):
     with _rig(tmp_path) as (sitl, station, serve, session):
-        _say(station, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)   # "arm throttle", in MANUAL
+        station_command(station, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)   # "arm throttle", in MANUAL
         assert sitl.state().armed and sitl.state().mode == MANUAL
         serve.start()
         assert wait_until(lambda: any(e.get("control") == "paused-by-operator" for e in _control_events(
@@ -241,7 +230,7 @@ def test_a_fly_to_here_made_while_the_service_was_down_stands_after_its_restart(
         serve.end(sig)
         if sig == signal.SIGTERM:
             assert wait_until(lambda: sitl.state().mode == HOLD, 5), sitl.state()
-            _say(station, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+            station_command(station, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
         x, y, _ = sitl.state().believed
         goal = (x - 3.0, y + 4.0)
         station.mav.set_position_target_local_ned_send(0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3580, goal[0], goal[1], 0,
