@@ -208,6 +208,9 @@ class Service:
         self._stop = threading.Event()
         self._stopped = threading.Event()
         self._alive = time.monotonic()
+        #: longest s between two of the worker's loops (an update, a tick's wait, the machine's
+        #: scheduling): how late a verdict the worker gives at its ticks can come
+        self.loop_gap_max = 0.0
         self._snapshot_lock = threading.Lock()
         self._state: dict[str, Any] = {}
         self._health: dict[str, Any] = {}
@@ -762,8 +765,11 @@ class Service:
     def _work(self) -> None:
         core = self.core
         try:
+            self._alive = time.monotonic()
             while not self._stop.is_set():
-                self._alive = time.monotonic()
+                looped = time.monotonic()
+                self.loop_gap_max = max(self.loop_gap_max, looped - self._alive)
+                self._alive = looped
                 try:
                     item = self._queue.get(timeout=WORKER_TICK)
                 except queue.Empty:

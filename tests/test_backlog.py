@@ -233,9 +233,10 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
             # verdict (their longest in this run, or the worker's longest stall between loops: a
             # loaded machine widens the bound with them), and the ticks' and this poll's period
             gap = max(b - a for a, b in zip(polls, polls[1:]))
-            slack = 2.0 * max(max(flushes), max(stalls)) + gap + 0.5
+            worker = max(max(flushes), max(stalls), svc.loop_gap_max)   # the worker's own, not only as polled
+            slack = 2.0 * worker + gap + 0.5
             assert timeout < declared - heard <= timeout + grace + slack, (declared - heard, max(flushes), max(stalls),
-                                                                           gap)
+                                                                           svc.loop_gap_max, gap)
             assert sum(behind_while_silent) > len(behind_while_silent) / 2, "the flood did not hold the service behind"
             assert svc.pushed_back > 0 and svc.dropped == 0
     finally:
