@@ -12,6 +12,15 @@ message to the callbacks (on the worker thread: keep them quick) and to the queu
 by :meth:`MavlinkLink.recv`. Bad frames are counted in :attr:`MavlinkLink.stats` and
 dropped; the link keeps working.
 
+The vehicle's frames (``/out``: telemetry, heartbeats, acks) go out through a Zenoh
+advanced publisher that numbers and caches them (:data:`OUT_CACHE` frames); the ground
+station side subscribes with recovery, so frames a stalled or cut link dropped (a stall
+longer than Zenoh's lease closes the transport and drops what it had queued) come back,
+in order, when the link is back; those the cache no longer holds are counted
+(``missed``). No history is asked for at start (a vehicle's old frames would look like a
+clock gone back), and the commands (``/in``) are not cached: a command that comes
+after its outage could be stale, and the ground station sends again what it still wants.
+
     with MavlinkLink(session, 1, side="gcs", source_system=255, source_component=190) as link:
         link.send(link.mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
         msg = link.recv(timeout=1.0)
@@ -27,6 +36,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import zenoh
+import zenoh.ext
 
 from robustloc.bridges import keys
 from robustloc.bridges.framing import (
@@ -48,6 +58,30 @@ MessageCallback = Callable[[Any], None]
 #: instead of pymavlink's ``msg.pack``: the service's target, on the loop's critical path
 FAST_PACKED = ("SET_POSITION_TARGET_LOCAL_NED",)
 
+#: frames of the vehicle side kept for a ground station that missed them: about 60 s of the
+#: SITL's streams (about 65 frames/s), a few seconds more than the 1 024 bearings a sensor keeps
+OUT_CACHE = 4096
+#: s between the vehicle side's sequence heartbeats, by which the loss of its last frame is seen
+MISS_HEARTBEAT = 0.5
+
+
+def declare_out_publisher(session: zenoh.Session, key: str) -> Any:
+    """The vehicle side's publisher of ``<prefix>/<vehicle>/mavlink/out``: frames numbered
+    and the last :data:`OUT_CACHE` cached, so a ground station that missed some gets them
+    back (:func:`declare_out_subscriber`); every vehicle side (the SITL's link, the UDP
+    router in front of an autopilot) declares it here."""
+    return zenoh.ext.declare_advanced_publisher(
+        session, key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM, cache=zenoh.ext.CacheConfig(OUT_CACHE),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=MISS_HEARTBEAT), publisher_detection=True)
+
+
+def declare_out_subscriber(session: zenoh.Session, key: str, callback: Callable[[Any], None]) -> Any:
+    """The ground station side's subscriber of ``/out``: frames a link dropped are fetched
+    from the vehicle side's cache and delivered in order; no history at start. Frames of a
+    plain publisher (a foreign bridge) come as they are."""
+    return zenoh.ext.declare_advanced_subscriber(
+        session, key, callback, recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+
 
 def mav(source_system: int, source_component: int, dialect: str = "ardupilotmega") -> Any:
     """Alias of :func:`new_mavlink`: a pymavlink MAVLink 2 codec for building messages."""
@@ -63,15 +97,17 @@ class MavlinkLink:
     dialect: pymavlink v20 dialect name. signing: optional :class:`SigningConfig`.
     queue_size: bound of the inbound and recv queues. recv_queue: keep good messages for
     :meth:`recv` (off for a link read only through callbacks, which then queues nothing).
-    Counters of loss: ``dropped`` (the inbound queue was full: a sample never decoded) and
-    ``overflow`` (the recv queue was full: its oldest message, never read, was discarded).
+    Counters of loss: ``dropped`` (the inbound queue was full: a sample never decoded),
+    ``overflow`` (the recv queue was full: its oldest message, never read, was discarded)
+    and, on the gcs side, ``missed`` (frames of the vehicle lost in transit that its cache
+    no longer held).
     inline: decode on the Zenoh thread and call the callbacks there, skipping the link's
     worker (one thread handoff less per frame); only for callbacks that just hand off,
     like the service's enqueue.
     """
 
     COUNTERS = ("received", "sent", "sent_raw", BAD_CRC, BAD_SIGNATURE, UNSIGNED_REJECTED, UNKNOWN_ID,
-                TRUNCATED, GARBAGE, "dropped", "overflow", "callback_errors")
+                TRUNCATED, GARBAGE, "dropped", "overflow", "missed", "callback_errors")
 
     def __init__(
         self,
@@ -123,12 +159,23 @@ class MavlinkLink:
         self._inline = bool(inline)
         self._rx_lock = threading.Lock()
 
+        self._miss_listener: Any = None
+        self._matcher: Any = None
         try:
-            self._publisher = session.declare_publisher(self.tx_key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
-            self._matching_listener = self._publisher.declare_matching_listener(self._on_matching)
-            if self._publisher.matching_status.matching:
+            if side == "vehicle":
+                self._publisher = declare_out_publisher(session, self.tx_key)
+                # zenoh-python's AdvancedPublisher has no matching status: a plain declaration
+                # on the same key (never put on) watches it
+                self._matcher = session.declare_publisher(self.tx_key)
+                self._subscriber = session.declare_subscriber(self.rx_key, self._on_sample)
+            else:
+                self._publisher = session.declare_publisher(self.tx_key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
+                self._subscriber = declare_out_subscriber(session, self.rx_key, self._on_sample)
+                self._miss_listener = self._subscriber.sample_miss_listener(self._on_miss)
+            matcher = self._matcher or self._publisher
+            self._matching_listener = matcher.declare_matching_listener(self._on_matching)
+            if matcher.matching_status.matching:
                 self._matched.set()
-            self._subscriber = session.declare_subscriber(self.rx_key, self._on_sample)
         except zenoh.ZError as exc:
             if self._signer is not None:
                 self._signer.close()
@@ -285,7 +332,8 @@ class MavlinkLink:
             return
         with self._pub_lock:
             self._closed.set()
-            for entity in (self._subscriber, self._peer_subscriber, self._matching_listener, self._publisher):
+            for entity in (self._miss_listener, self._subscriber, self._peer_subscriber, self._matching_listener,
+                           self._matcher, self._publisher):
                 if entity is None:
                     continue
                 try:
@@ -332,6 +380,12 @@ class MavlinkLink:
             self._matched.set()
         else:
             self._matched.clear()
+
+    def _on_miss(self, miss: Any) -> None:
+        """Frames of the vehicle lost in transit and no longer in its cache (gcs side)."""
+        self._count("missed", miss.nb)
+        logger.warning("MAVLink link %s for vehicle %d: %d frames of the vehicle lost in transit",
+                       self.side, self.vehicle, miss.nb)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self._inline:   # decode here and call back at once (callbacks must only hand off)

@@ -11,7 +11,9 @@ survive. The endpoint is a pymavlink connection string:
 ``endpoint_role="gcs"`` (default): the endpoint is a ground station; frames on
 ``<prefix>/<v>/mavlink/out`` go to it, frames from it are published on ``/mavlink/in``.
 ``endpoint_role="vehicle"``: the endpoint is a vehicle (e.g. ArduPilot SITL on UDP); its
-frames are published on ``/out`` and frames on ``/in`` are sent to it.
+frames are published on ``/out`` (numbered and cached, as every vehicle side's:
+:func:`~robustloc.bridges.mavlink_link.declare_out_publisher`) and frames on ``/in`` are
+sent to it.
 
 Frames from the endpoint are checked (framing, CRC for message ids the dialect knows);
 bad ones are counted and dropped. Unknown message ids are forwarded unchanged.
@@ -30,6 +32,7 @@ from pymavlink import mavutil
 
 from robustloc.bridges import keys
 from robustloc.bridges.framing import BAD_CRC, GARBAGE, TRUNCATED, UNKNOWN_ID, decode_frame, load_dialect, new_mavlink, split_frames
+from robustloc.bridges.mavlink_link import declare_out_publisher
 from robustloc.errors import InputError, TransportError
 
 logger = logging.getLogger(__name__)
@@ -99,7 +102,11 @@ class UdpRouter:
         except (OSError, ValueError) as exc:
             raise TransportError(f"cannot open MAVLink endpoint {self.endpoint}: {exc}") from exc
         try:
-            self._publisher = self.session.declare_publisher(self.zenoh_tx, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
+            if self.endpoint_role == "vehicle":   # an autopilot's frames: cached for a ground station that misses some
+                self._publisher = declare_out_publisher(self.session, self.zenoh_tx)
+            else:
+                self._publisher = self.session.declare_publisher(self.zenoh_tx,
+                                                                 encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
             self._subscriber = self.session.declare_subscriber(self.zenoh_rx, self._on_sample)
         except zenoh.ZError as exc:
             self._conn.close()

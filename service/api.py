@@ -20,7 +20,7 @@ from robustloc.errors import ConfigError, RobustlocError, StorageError
 from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.intake import MAX_PAYLOAD
-from robustloc.service.vehicles import NOT_READY_COMMANDS, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase
+from robustloc.service.vehicles import MISSED_WINDOW, NOT_READY_COMMANDS, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
 _MISSION = {"type": "object", "required": ["state", "reason", "steps", "max_steps", "paused_by_operator"],
@@ -332,6 +332,9 @@ class ServiceApi:
             f"vehicle {v}: its telemetry comes on two clocks (two autopilots with SYSID_THISMAV {v}?)"
             for v, vs in self.vehicles.items()
             if vs.two_clocks_wall is not None and now - vs.two_clocks_wall <= TWO_CLOCKS_WINDOW] + [
+            f"vehicle {v}: {vs.bearings_missed} bearing(s) lost in transit (no longer in its sensor's cache)"
+            for v, vs in self.vehicles.items()
+            if vs.missed_wall is not None and now - vs.missed_wall <= MISSED_WINDOW] + [
             f"vehicle {v}: no bearings: held after {self.config.max_moves_without_bearing} moves without one"
             + self._refused_since(v) for v in blind] + (
             ["behind on its input (queue full, inputs held upstream)"] if behind else [])

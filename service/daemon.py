@@ -233,6 +233,7 @@ class Service:
         self.drain_batch = DRAIN_BATCH
         #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
         self.listeners: list[Any] = []
+        self._bearing_sources: dict[str, int] = {}   # a bearing publisher's id -> its vehicle
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Service":
@@ -274,7 +275,9 @@ class Service:
                 self.session, f"{p}/*/bearing", zenoh.handlers.FifoChannel(BEARING_CHANNEL),
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
                 recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
-            self._subs.append(bearings)
+            # bearings lost in transit that the sensor's cache no longer held: counted, named by
+            # health (the listener is undeclared before its subscriber)
+            self._subs += [bearings.sample_miss_listener(self._on_bearing_miss), bearings]
             pump = threading.Thread(target=self._pump_bearings, args=(bearings,), name="service-bearings", daemon=True)
             pump.start()
             self._pumps.append(pump)
@@ -689,7 +692,13 @@ class Service:
             self._enqueue(("refused", "bearing", str(exc)))
             return
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+        if sample.source_info is not None:   # whose bearings a sample-miss event is about
+            self._bearing_sources[str(sample.source_info.source_id)] = vehicle
         self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter(), attachment))
+
+    def _on_bearing_miss(self, miss: Any) -> None:
+        """Zenoh's sample-miss listener: bearings of one sensor it could not recover."""
+        self._enqueue_nowait(("missed", self._bearing_sources.get(str(miss.source)), miss.nb))
 
     def _pump_bearings(self, subscriber) -> None:
         """Move bearings from the subscriber's channel to the worker's queue until it is
@@ -813,6 +822,8 @@ class Service:
                     self._answer(core, item[1], item[2], item[3])
             elif kind == "refused":   # a request a callback refused at once: counted here
                 core.reject(item[1], item[2])
+            elif kind == "missed":
+                core.bearings_missed(item[1], item[2], now)
         except StorageError:
             raise   # fail-stop: nothing more is accepted or commanded, the heartbeat stops
         except RobustlocError as exc:

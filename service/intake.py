@@ -80,6 +80,18 @@ class BearingIntake:
             return
         self._admit(vs, b, now)
 
+    def bearings_missed(self, vehicle: int | None, n: int, now: float) -> None:
+        """``n`` bearings of ``vehicle`` (None: a sensor not heard yet) lost in transit that its
+        publisher's cache no longer held (Zenoh's sample-miss detection): never to come,
+        counted (``bearing.missed``), said on diagnostics and, for MISSED_WINDOW s, by health."""
+        self.counters["bearing.missed"] += n
+        vs = self.vehicles.get(vehicle) if vehicle is not None else None
+        if vs is not None:
+            vs.bearings_missed += n
+            vs.missed_wall = now
+        self.reject("vehicle", f"{'a sensor' if vs is None else f'vehicle {vehicle}'}: {n} bearing(s) lost in "
+                               "transit, no longer in its sensor's cache")
+
     def _refuse_bearing(self, vehicle: int | None, reason: str) -> None:
         """Refuse a bearing on ``vehicle``'s key (None: not known) for ``reason``: counted and
         published as any refusal, and kept on the vehicle until it has one accepted, so that

@@ -92,6 +92,8 @@ REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered bur
 #: one SYSID_THISMAV (a live stream is never reordered so; a re-delivered burst falls behind once)
 TWO_CLOCKS_TIMES = 3
 TWO_CLOCKS_WINDOW = 10.0
+#: s of wall time health names bearings of a vehicle lost in transit (beyond its sensor's cache)
+MISSED_WINDOW = 60.0
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
@@ -253,6 +255,8 @@ class VehicleState:
     #: wall s of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
     interleaved: deque = field(default_factory=lambda: deque(maxlen=TWO_CLOCKS_TIMES))
     two_clocks_wall: float | None = None   # wall s its telemetry was last seen on two clocks
+    bearings_missed: int = 0          # its bearings lost in transit that its sensor's cache no longer held
+    missed_wall: float | None = None  # wall s the last of them was found missing
     suspect: list = field(default_factory=list)   # Bearings that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key

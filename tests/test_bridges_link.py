@@ -162,7 +162,7 @@ def test_overflow_and_dropped_count_only_messages_really_lost(zenoh_pair):
     links = (vehicle, reader, listener, slow)
     try:
         assert vehicle.wait_for_peer(5.0) and reader.wait_for_peer(5.0)
-        assert wait_until(lambda: vehicle._publisher.matching_status.matching, 5.0)
+        assert wait_until(lambda: vehicle._matcher.matching_status.matching, 5.0)
         for _ in range(12):
             vehicle.send(heartbeat(vehicle))
         # the reader read nothing: the 7 oldest of 12 are lost, the 5 newest wait

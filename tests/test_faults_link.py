@@ -10,6 +10,7 @@ lockstep SITL with ArduPilot's GCS failsafe.
 from __future__ import annotations
 
 import json
+import math
 import select
 import socket
 import threading
@@ -17,12 +18,14 @@ import time
 
 import pytest
 import zenoh
+import zenoh.ext
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from conftest import free_port, query_json, wait_until, zenoh_config
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import new_mavlink
+from robustloc.bridges.messages import Bearing
 from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
@@ -130,12 +133,16 @@ class LinkRig:
     """Service on session a (listens), SITL on session b (connects through the proxy)."""
 
     def __init__(self, tmp_path, steps: int, sitl_params=(), lockstep: bool = True, udp: tuple[str, ...] = (),
-                 **cfg) -> None:
+                 lease_ms: int | None = None, **cfg) -> None:
         self.endpoint_port = free_port()
-        self.a = zenoh.open(zenoh_config(listen=(f"tcp/127.0.0.1:{self.endpoint_port}",)))
+        conf_a = zenoh_config(listen=(f"tcp/127.0.0.1:{self.endpoint_port}",))
         self.proxy = TcpProxy(self.endpoint_port)
         conf = zenoh_config(connect=(f"tcp/127.0.0.1:{self.proxy.port}",))
         conf.insert_json5("scouting/gossip/enabled", "false")   # only ever through the proxy
+        if lease_ms is not None:   # a stall longer than the lease closes the transport
+            for c in (conf_a, conf):
+                c.insert_json5("transport/link/tx/lease", str(lease_ms))
+        self.a = zenoh.open(conf_a)
         self.b = zenoh.open(conf)
         assert wait_until(lambda: list(self.b.info.peers_zid()), 10)
         self.config = ServiceConfig(vehicles=(1,), max_steps=steps, candidates=72,
@@ -319,3 +326,95 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
     finally:
         station.close()
         rig.close()
+
+
+def test_a_stall_past_the_zenoh_lease_mid_leg_the_arrival_bearing_completes_its_step_on_its_pose(tmp_path):
+    """The SITL's link stalls (both directions) while the rover drives a leg, for longer than
+    Zenoh's lease: the transport closes and what it had queued is dropped. The rover arrives
+    and takes its bearing during the stall. When the link is back, the bearing comes back from
+    the sensor's publisher cache and the arrival's telemetry from the MAVLink publisher's, so
+    the bearing completes its step on a pose of its own, at the arrival. Without the
+    telemetry the bearing went onto the pose before the stall (2 s of driving away), did not
+    complete the step, the service re-planned after ``bearing_timeout`` and one odometry
+    factor spanned two steps."""
+    steps, r = 6, PAPER.step
+    leg_s = 1.5
+    rig = LinkRig(tmp_path, steps, sitl_params=(("WP_SPEED", r / leg_s),), lockstep=False, lease_ms=1500,
+                  heartbeat_timeout=3.0, arrival_timeout=30.0)
+    try:
+        with Service(rig.config, session=rig.a) as svc:
+            rig.sitl.start()
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 2, 30)
+            legs = rig.sitl.state().legs_completed
+            # mid-leg: the service's target reached the rover, its arrival is ahead
+            assert wait_until(lambda: rig.sitl.state().moving and rig.sitl.state().legs_completed == legs, 10)
+            rig.proxy.stall()
+            t0 = time.monotonic()
+            assert wait_until(lambda: rig.sitl.state().legs_completed > legs, 2 * leg_s + 1), "no arrival in the stall"
+            assert wait_until(lambda: not list(rig.b.info.peers_zid()), 10), "the transport did not close"
+            assert wait_until(lambda: svc.core.vehicles[1].link == "lost", 5)
+            time.sleep(max(0.0, t0 + 5.0 - time.monotonic()))   # the stall lasts 5 s: a scenario, not a wait
+            rig.proxy.resume()
+            assert svc.wait(timeout=60), "mission did not finish after the link came back"
+            state = svc.core.state()
+            missed = svc.links[1].stats.get("missed", 0)
+    finally:
+        rig.close()
+    assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: steps}
+    assert missed == 0
+    counters = state["counters"]
+    assert counters.get("rejected.mission", 0) == 0, "the service waited for a bearing it had, then re-planned"
+    with Journal(tmp_path / "journal.db") as j:
+        events = [(e.kind, e.payload) for e in j.events(("odometry", "bearing"))]
+    bearings = [p for k, p in events if k == "bearing"]
+    arrivals = [x for x in rig.truth if "bearing" in x]   # the arming look and each arrival
+    assert len(bearings) == len(arrivals) == steps + 1
+    assert [b["completes_step"] for b in bearings] == [False] + [True] * steps
+    odometry = [p for k, p in events if k == "odometry"]
+    # one pose per arrival, at its bearing's time, each one step from the last
+    assert [o["time"] for o in odometry] == [b["time"] for b in bearings[1:]]
+    assert [b["pose_index"] for b in bearings] == list(range(steps + 1))
+    for o in odometry:
+        assert 0.5 * r < math.hypot(*o["displacement"]) < 1.5 * r, o
+
+
+def test_bearings_lost_past_the_sensors_cache_are_counted_and_named_by_health(tmp_path):
+    """A sensor whose cache holds 4 bearings publishes 10 while its link is stalled past
+    Zenoh's lease: the 4 newest come back, the 6 others cannot. The service counts them
+    (``bearing.missed``), says so on diagnostics, and health names the vehicle; they are not
+    refused bearings."""
+    rig = LinkRig(tmp_path, 5, lease_ms=1500)   # the SITL is not started: only this sensor publishes
+    diags: list[dict] = []
+    dsub = rig.a.declare_subscriber(keys.diagnostics("robustloc"), lambda s: diags.append(
+        json.loads(s.payload.to_bytes())))
+    pub = None
+    try:
+        with Service(rig.config, session=rig.a) as svc:
+            pub = zenoh.ext.declare_advanced_publisher(
+                rig.b, keys.bearing("robustloc", 1), cache=zenoh.ext.CacheConfig(4),
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=0.5), publisher_detection=True)
+
+            def put(seq: int) -> None:
+                pub.put(Bearing(vehicle=1, time=1.0 + seq, azimuth=0.5, frame="world", sigma=0.05, seq=seq).to_bytes())
+
+            counters = svc.core.counters
+            put(0)   # the service's subscriber asks late publishers for their history: not lost
+            assert wait_until(lambda: counters["bearing.before_position"] == 1, 10)
+            rig.proxy.stall()
+            assert wait_until(lambda: not list(rig.b.info.peers_zid()), 10), "the transport did not close"
+            for seq in range(1, 11):
+                put(seq)
+            rig.proxy.resume()
+            assert wait_until(lambda: counters["bearing.missed"] == 6, 20), dict(counters)
+            assert wait_until(lambda: counters["bearing.before_position"] == 1 + 4, 10), dict(counters)
+            health = svc.core.health(worker_alive=True)
+            refused = counters["rejected.bearing"]
+    finally:
+        if pub is not None:
+            pub.undeclare()
+        dsub.undeclare()
+        rig.close()
+    assert health["status"] == "degraded"
+    assert "vehicle 1: 6 bearing(s) lost in transit (no longer in its sensor's cache)" in health["reasons"]
+    assert refused == 0
+    assert any("6 bearing(s) lost in transit" in r["reason"] for d in diags for r in d["last_rejections"])
