@@ -23,7 +23,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from conftest import free_port, query_json, wait_until, zenoh_config
-from robustloc.bridges import keys
+from robustloc.bridges import keys, mavlink_link
 from robustloc.bridges.mavlink_link import new_mavlink
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
@@ -287,12 +287,17 @@ def _station_says(station, command: int, *params: float) -> None:
     raise AssertionError(f"the rover did not accept command {command}")
 
 
-def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is_back(tmp_path):
+@pytest.mark.parametrize("cache", [None, 1])
+def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is_back(tmp_path, monkeypatch, cache):
     """The service's link to the rover is cut; meanwhile a ground station on the rover's own
-    UDP link switches it to MANUAL and back to GUIDED (unheard by the service). Back, the
-    rover is GUIDED and armed as the service left it, but Rover enters GUIDED stopped, with no
+    UDP link switches it to MANUAL and back to GUIDED. Back, the rover is GUIDED and armed as
+    the service left it. Its frames of the cut come back from its cache, so the service sees
+    the MANUAL and the vehicle is its operator's. With a cache of one frame they are lost
+    (unheard, as from a bridge that caches nothing), but Rover enters GUIDED stopped, with no
     destination: the rover, which reported the service's destination before, reports none,
-    so the service takes it for its operator's and sends it nothing (it used to drive it on)."""
+    so the service takes it for its operator's too and sends it nothing (it used to drive it on)."""
+    if cache is not None:
+        monkeypatch.setattr(mavlink_link, "OUT_CACHE", cache)
     udp = free_port("udp")
     rig = LinkRig(tmp_path, 0, lockstep=False, udp=(f"udpout:127.0.0.1:{udp}",))
     station = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp}", source_system=255, source_component=190)
@@ -313,7 +318,10 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
             sent = len(rig.targets)
             rig.proxy.reopen()
             assert wait_until(lambda: vs.control == "paused-by-operator", 30), (vs.to_dict(0.0), svc.core.counters)
-            assert "reports no destination" in vs.control_reason, vs.control_reason
+            if cache is None:
+                assert "left GUIDED/armed (mode 0, armed True)" in vs.control_reason, vs.control_reason
+            else:
+                assert "reports no destination" in vs.control_reason, vs.control_reason
             legs, t0 = rig.sitl.state().legs_completed, time.monotonic()
             while time.monotonic() - t0 < 3.0:   # the operator's GUIDED stands: nothing from the service
                 rover = rig.sitl.state()
@@ -322,7 +330,8 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
                 time.sleep(0.05)
             health = query_json(rig.b, keys.service_queryable("robustloc", "health"))
             assert health["vehicles_paused_by_operator"] == [1]
-            assert svc.core.counters["vehicle.destination_cleared"] == 1
+            assert svc.core.counters["vehicle.destination_cleared"] == (cache is not None)
+            assert (svc.links[1].stats["missed"] > 0) == (cache is not None)
     finally:
         station.close()
         rig.close()
