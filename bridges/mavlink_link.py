@@ -63,16 +63,61 @@ FAST_PACKED = ("SET_POSITION_TARGET_LOCAL_NED",)
 OUT_CACHE = 4096
 #: s between the vehicle side's sequence heartbeats, by which the loss of its last frame is seen
 MISS_HEARTBEAT = 0.5
+#: s a frame may come later than the link's least delay (now - its send stamp) and be live
+LATE_FRAME = 0.25
+#: s wall of frames all later than that before their delay is the link's new least (a clock of
+#: the vehicle's host stepped): an outage's burst is delivered in well under that
+LATE_ACCEPT = 3.0
 
 
-def declare_out_publisher(session: zenoh.Session, key: str) -> Any:
+class OutPublisher:
     """The vehicle side's publisher of ``<prefix>/<vehicle>/mavlink/out``: frames numbered
     and the last :data:`OUT_CACHE` cached, so a ground station that missed some gets them
-    back (:func:`declare_out_subscriber`); every vehicle side (the SITL's link, the UDP
-    router in front of an autopilot) declares it here."""
-    return zenoh.ext.declare_advanced_publisher(
-        session, key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM, cache=zenoh.ext.CacheConfig(OUT_CACHE),
-        sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=MISS_HEARTBEAT), publisher_detection=True)
+    back (:func:`declare_out_subscriber`), and each stamped with the session's clock, so it
+    can tell a frame of an outage from a live one (:class:`FrameDelay`). Every vehicle side
+    (the SITL's link, the UDP router in front of an autopilot) publishes through it."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._session = session
+        self._publisher = zenoh.ext.declare_advanced_publisher(
+            session, key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM, cache=zenoh.ext.CacheConfig(OUT_CACHE),
+            sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=MISS_HEARTBEAT), publisher_detection=True)
+
+    def put(self, frame: bytes) -> None:
+        self._publisher.put(frame, timestamp=self._session.new_timestamp())
+
+    def undeclare(self) -> None:
+        self._publisher.undeclare()
+
+
+class FrameDelay:
+    """Whether the frames of one vehicle side come live or late: each one's delay (now - its
+    :class:`OutPublisher` stamp, s) against the least seen (which absorbs the offset between
+    the two hosts' clocks); later than that by more than LATE_FRAME s, it was sent during an
+    outage and recovered or queued. Delays late for LATE_ACCEPT s in a row are the new least
+    (the vehicle's host clock stepped)."""
+
+    def __init__(self) -> None:
+        self.least: float | None = None
+        self._late_since: float | None = None
+
+    def late(self, sample: zenoh.Sample, now: float | None = None) -> bool:
+        """Whether ``sample`` came late; False for an unstamped one (a plain publisher)."""
+        if sample.timestamp is None:
+            return False
+        now = time.time() if now is None else now
+        delay = now - sample.timestamp.get_time().timestamp()
+        if self.least is None or delay < self.least:
+            self.least = delay
+        if delay <= self.least + LATE_FRAME:
+            self._late_since = None
+            return False
+        if self._late_since is None:
+            self._late_since = now
+        if now - self._late_since < LATE_ACCEPT:
+            return True
+        self.least, self._late_since = delay, None
+        return False
 
 
 def declare_out_subscriber(session: zenoh.Session, key: str, callback: Callable[[Any], None]) -> Any:
@@ -152,18 +197,20 @@ class MavlinkLink:
         self._ids = (source_system, source_component)
         self._session = session
         self._taps: list[Callable[[bytes], None]] = []
-        self._inbox: queue.Queue[bytes | None] = queue.Queue(maxsize=queue_size)
+        self._inbox: queue.Queue[tuple[bytes, bool] | None] = queue.Queue(maxsize=queue_size)
         self._messages: queue.Queue[Any] | None = queue.Queue(maxsize=queue_size) if recv_queue else None
         self._closed = threading.Event()
         self._matched = threading.Event()
         self._inline = bool(inline)
         self._rx_lock = threading.Lock()
+        self._delay = FrameDelay()
+        self._late = False
 
         self._miss_listener: Any = None
         self._matcher: Any = None
         try:
             if side == "vehicle":
-                self._publisher = declare_out_publisher(session, self.tx_key)
+                self._publisher = OutPublisher(session, self.tx_key)
                 # zenoh-python's AdvancedPublisher has no matching status: a plain declaration
                 # on the same key (never put on) watches it
                 self._matcher = session.declare_publisher(self.tx_key)
@@ -202,6 +249,13 @@ class MavlinkLink:
     def signing_timestamp(self) -> int | None:
         """Current signing timestamp (10 us since 2015), None without signing."""
         return None if self._signer is None else self._signer.timestamp
+
+    @property
+    def late(self) -> bool:
+        """During a callback: whether the frame being delivered came late (gcs side: sent
+        LATE_FRAME s or more before it came, beyond the link's least delay; one of an
+        outage's, recovered from the vehicle's cache or queued on the way)."""
+        return self._late
 
     def add_callback(self, fn: MessageCallback) -> None:
         """Call ``fn(msg)`` for every good message, on the link's worker thread (keep it quick)."""
@@ -391,11 +445,12 @@ class MavlinkLink:
         if self._inline:   # decode here and call back at once (callbacks must only hand off)
             with self._rx_lock:
                 if not self._closed.is_set():
+                    self._late = self._delay.late(sample)
                     self._handle(sample.payload.to_bytes())
             return
         # Zenoh thread: copy the bytes and return
         try:
-            self._inbox.put_nowait(sample.payload.to_bytes())
+            self._inbox.put_nowait((sample.payload.to_bytes(), self._delay.late(sample)))
         except queue.Full:
             self._count("dropped")
 
@@ -403,11 +458,12 @@ class MavlinkLink:
         wake = 1.0 if self._signer is None else min(1.0, self._signer.config.persist_interval)
         while True:
             try:
-                data = self._inbox.get(timeout=wake)
+                item = self._inbox.get(timeout=wake)
             except queue.Empty:
-                data = b""
-            if data is None:
+                item = (b"", False)
+            if item is None:
                 return
+            data, self._late = item
             if data:
                 self._handle(data)
             if self._signer is not None:

@@ -12,7 +12,7 @@ survive. The endpoint is a pymavlink connection string:
 ``<prefix>/<v>/mavlink/out`` go to it, frames from it are published on ``/mavlink/in``.
 ``endpoint_role="vehicle"``: the endpoint is a vehicle (e.g. ArduPilot SITL on UDP); its
 frames are published on ``/out`` (numbered and cached, as every vehicle side's:
-:func:`~robustloc.bridges.mavlink_link.declare_out_publisher`) and frames on ``/in`` are
+:class:`~robustloc.bridges.mavlink_link.OutPublisher`) and frames on ``/in`` are
 sent to it.
 
 Frames from the endpoint are checked (framing, CRC for message ids the dialect knows);
@@ -32,7 +32,7 @@ from pymavlink import mavutil
 
 from robustloc.bridges import keys
 from robustloc.bridges.framing import BAD_CRC, GARBAGE, TRUNCATED, UNKNOWN_ID, decode_frame, load_dialect, new_mavlink, split_frames
-from robustloc.bridges.mavlink_link import declare_out_publisher
+from robustloc.bridges.mavlink_link import OutPublisher
 from robustloc.errors import InputError, TransportError
 
 logger = logging.getLogger(__name__)
@@ -103,7 +103,7 @@ class UdpRouter:
             raise TransportError(f"cannot open MAVLink endpoint {self.endpoint}: {exc}") from exc
         try:
             if self.endpoint_role == "vehicle":   # an autopilot's frames: cached for a ground station that misses some
-                self._publisher = declare_out_publisher(self.session, self.zenoh_tx)
+                self._publisher = OutPublisher(self.session, self.zenoh_tx)
             else:
                 self._publisher = self.session.declare_publisher(self.zenoh_tx,
                                                                  encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)

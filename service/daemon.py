@@ -678,7 +678,7 @@ class Service:
         link alive (ServiceCore.tick); then it goes to the worker like every input."""
         if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == vehicle and autopilot.decode(msg).from_autopilot:
             self._heard[vehicle] = time.monotonic()
-        self._enqueue(("mavlink", vehicle, msg))
+        self._enqueue(("mavlink", vehicle, msg, self.links[vehicle].late))
 
     def _on_station(self, vehicle: int, msg: Any) -> None:
         """Another node's message to ``vehicle``: only those that drive it go to the worker."""
@@ -814,7 +814,7 @@ class Service:
             if kind == "bearing":
                 core.handle_bearing_payload(item[1], item[2], now, received=item[3], attachment=item[4])
             elif kind == "mavlink":
-                core.handle_mavlink(item[1], item[2], now)
+                core.handle_mavlink(item[1], item[2], now, late=item[3])
             elif kind == "station":
                 core.handle_other_station(item[1], item[2])
             elif kind == "query":

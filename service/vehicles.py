@@ -94,11 +94,6 @@ TWO_CLOCKS_TIMES = 3
 TWO_CLOCKS_WINDOW = 10.0
 #: s of wall time health names bearings of a vehicle lost in transit (beyond its sensor's cache)
 MISSED_WINDOW = 60.0
-#: fraction of a vehicle's usual heartbeat interval (1 s for ArduPilot) that two heartbeats at
-#: least are apart when they are live: after an outage its frames come back first (from the
-#: vehicle's cache, or queued on the way), oldest first and all at once, and the vehicle's
-#: state is that of the burst's end only then
-LIVE_HEARTBEAT_FRACTION = 0.5
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
@@ -262,8 +257,7 @@ class VehicleState:
     two_clocks_wall: float | None = None   # wall s its telemetry was last seen on two clocks
     bearings_missed: int = 0          # its bearings lost in transit that its sensor's cache no longer held
     missed_wall: float | None = None  # wall s the last of them was found missing
-    catching_up: bool = False         # back after an outage: its frames of the outage may still be coming
-    hb_interval: float = 1.0          # s wall, its usual heartbeat interval (a running mean)
+    catching_up: bool = False         # its newest frame came late (one of an outage's, recovered or queued)
     suspect: list = field(default_factory=list)   # Bearings that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
@@ -401,13 +395,22 @@ class VehicleControl:
     """The link and mission controller (mixed into ServiceCore; uses its vehicles,
     journal, estimator, outputs and encoder)."""
 
-    def handle_mavlink(self, vehicle: int, msg: Any, now: float) -> None:
+    def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False) -> None:
         """A parsed MAVLink message from ``vehicle``'s link: counted by type, then its
-        telemetry value (bridges.autopilot.decode) drives the vehicle's state."""
+        telemetry value (bridges.autopilot.decode) drives the vehicle's state. ``late``: the
+        frame was sent well before it came (:attr:`MavlinkLink.late`: after an outage the
+        outage's frames come first, oldest first, from the vehicle's cache or queued on the
+        way); the vehicle is judged on it in order, but configured and commanded again only
+        once its frames are live (a GUIDED early in the burst is not its state now when an
+        operator's MANUAL follows in it)."""
         vs = self.vehicles.get(vehicle)
         if vs is None:
             self.counters["mavlink.unknown_vehicle"] += 1
             return
+        if msg.get_srcSystem() == vehicle:
+            vs.catching_up = late
+            if late:
+                self.counters["mavlink.late"] += 1
         if msg.get_srcSystem() != vehicle:
             self.counters["mavlink.wrong_system"] += 1
             if len(vs.other_systems) < MAX_OTHER_SYSTEMS:   # shown while the service waits for it
@@ -621,12 +624,6 @@ class VehicleControl:
         if not hb.from_autopilot:
             return
         vehicle = vs.vehicle
-        if vs.hb_wall is not None:
-            gap = now - vs.hb_wall
-            if vs.catching_up:
-                vs.catching_up = gap < LIVE_HEARTBEAT_FRACTION * vs.hb_interval   # at their pace again: live
-            elif gap < self.config.heartbeat_timeout:
-                vs.hb_interval += 0.2 * (gap - vs.hb_interval)
         vs.hb_wall = now
         if vs.origin_wall is None:
             vs.origin_wall = now
@@ -671,9 +668,6 @@ class VehicleControl:
             vs.link = Link.CONFIGURING
             if back or restored:   # the service's link to it was down: lost, or the service was
                 vs.back_wall, vs.back_after_restart = now, restored
-                # configured and commanded again once its heartbeats are live, not on a burst's
-                # first frames (a GUIDED before an operator's MANUAL in it): :meth:`_configure`
-                vs.catching_up = back
                 if self.config.target_reports and vs.own_targets and vs.mode == GUIDED and vs.armed:
                     # its destination may be an operator's now: seen before any target is sent
                     vs.report_gate = now + self.config.heartbeat_timeout
@@ -858,7 +852,7 @@ class VehicleControl:
         """Toward GUIDED and armed: observe, and command only a vehicle the service
         controls while the mission runs (a ground station's choice stands otherwise)."""
         if not vs.clock_checked or self.input_behind or vs.catching_up:
-            return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up
+            return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up (also on its frames)
         if vs.own_change is not None:
             if self._waited(vs.own_change[2], now) <= self.config.heartbeat_timeout:
                 return   # its own HOLD (or disarm) is on the way: the last heartbeat predates it
