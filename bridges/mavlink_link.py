@@ -101,12 +101,12 @@ class FrameDelay:
         self.least: float | None = None
         self._late_since: float | None = None
 
-    def late(self, sample: zenoh.Sample, now: float | None = None) -> bool:
-        """Whether ``sample`` came late; False for an unstamped one (a plain publisher)."""
-        if sample.timestamp is None:
+    def late(self, stamp: float | None, now: float) -> bool:
+        """Whether a frame stamped ``stamp`` (Unix s; None: unstamped, a plain publisher's)
+        that came at ``now`` (Unix s) came late."""
+        if stamp is None:
             return False
-        now = time.time() if now is None else now
-        delay = now - sample.timestamp.get_time().timestamp()
+        delay = now - stamp
         if self.least is None or delay < self.least:
             self.least = delay
         if delay <= self.least + LATE_FRAME:
@@ -216,7 +216,8 @@ class MavlinkLink:
                 self._matcher = session.declare_publisher(self.tx_key)
                 self._subscriber = session.declare_subscriber(self.rx_key, self._on_sample)
             else:
-                self._publisher = session.declare_publisher(self.tx_key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
+                self._publisher = session.declare_publisher(self.tx_key,
+                                                            encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
                 self._subscriber = declare_out_subscriber(session, self.rx_key, self._on_sample)
                 self._miss_listener = self._subscriber.sample_miss_listener(self._on_miss)
             matcher = self._matcher or self._publisher
@@ -445,12 +446,12 @@ class MavlinkLink:
         if self._inline:   # decode here and call back at once (callbacks must only hand off)
             with self._rx_lock:
                 if not self._closed.is_set():
-                    self._late = self._delay.late(sample)
+                    self._late = self._delay.late(_stamp(sample), time.time())
                     self._handle(sample.payload.to_bytes())
             return
         # Zenoh thread: copy the bytes and return
         try:
-            self._inbox.put_nowait((sample.payload.to_bytes(), self._delay.late(sample)))
+            self._inbox.put_nowait((sample.payload.to_bytes(), self._delay.late(_stamp(sample), time.time())))
         except queue.Full:
             self._count("dropped")
 
@@ -519,3 +520,8 @@ class MavlinkLink:
                     self._count("overflow")
                 except queue.Empty:
                     pass
+
+
+def _stamp(sample: zenoh.Sample) -> float | None:
+    """A sample's send stamp (Unix s), None without one."""
+    return None if sample.timestamp is None else sample.timestamp.get_time().timestamp()

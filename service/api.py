@@ -20,7 +20,9 @@ from robustloc.errors import ConfigError, RobustlocError, StorageError
 from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.intake import MAX_PAYLOAD
-from robustloc.service.vehicles import MISSED_WINDOW, NOT_READY_COMMANDS, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase
+from robustloc.service.vehicles import (
+    MISSED_WINDOW, NOT_READY_COMMANDS, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase,
+)
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
 _MISSION = {"type": "object", "required": ["state", "reason", "steps", "max_steps", "paused_by_operator"],

@@ -10,7 +10,7 @@ import pytest
 from conftest import wait_until
 
 from robustloc.bridges.framing import split_frames
-from robustloc.bridges.mavlink_link import MavlinkLink, new_mavlink
+from robustloc.bridges.mavlink_link import LATE_ACCEPT, LATE_FRAME, FrameDelay, MavlinkLink, new_mavlink
 from robustloc.errors import InputError, TransportError
 
 MAV_TYPE_GROUND_ROVER = 10
@@ -184,3 +184,24 @@ def test_overflow_and_dropped_count_only_messages_really_lost(zenoh_pair):
         release.set()
         for link in links:
             link.close()
+
+
+def test_frame_delay_tells_an_outages_frames_from_live_ones_and_takes_a_stepped_clock():
+    """Delays are judged against the least seen (the hosts' clock offset cancels): a frame
+    LATE_FRAME s later than that is late; late ones for LATE_ACCEPT s in a row are the new
+    normal (the vehicle host's clock stepped); an unstamped frame is never late."""
+    d = FrameDelay()
+    offset = -40.0   # the vehicle's host clock 40 s ahead of ours
+    assert not d.late(100.0 - offset, 100.0 + 0.02)        # first: the least delay
+    assert not d.late(101.0 - offset, 101.0 + 0.02 + LATE_FRAME / 2)
+    assert d.late(95.0 - offset, 102.0)                     # sent 7 s ago: an outage's frame
+    assert not d.late(102.0 - offset, 102.03)               # live again
+    assert not d.late(None, 103.0)
+    # its clock steps back 10 s: late until LATE_ACCEPT s have passed, then live
+    t = 104.0
+    assert d.late(t - 10.0 - offset, t)
+    while t + 0.5 < 104.0 + LATE_ACCEPT:
+        t += 0.5
+        assert d.late(t - 10.0 - offset, t)
+    assert not d.late(t + 0.5 - 10.0 - offset, t + 0.5)
+    assert not d.late(t + 1.0 - 10.0 - offset, t + 1.0)

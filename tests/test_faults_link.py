@@ -326,7 +326,7 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
             while time.monotonic() - t0 < 3.0:   # the operator's GUIDED stands: nothing from the service
                 rover = rig.sitl.state()
                 assert (rover.mode, rover.armed, rover.legs_completed, rover.moving) == (GUIDED, True, legs, False), \
-                    json.dumps({k: v for k, v in svc.core.counters.items() if not k.startswith("mavlink.") or k == "mavlink.late"})
+                    {k: n for k, n in svc.core.counters.items() if k.startswith(("command.", "vehicle.", "mavlink.late"))}
                 assert len(rig.targets) == sent
                 time.sleep(0.05)
             health = query_json(rig.b, keys.service_queryable("robustloc", "health"))
