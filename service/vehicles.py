@@ -94,6 +94,8 @@ REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered bur
 #: one SYSID_THISMAV (a live stream is never reordered so; a re-delivered burst falls behind once)
 TWO_CLOCKS_TIMES = 3
 TWO_CLOCKS_WINDOW = 10.0
+#: s of wall time health names bearings of a vehicle lost in transit (beyond its sensor's cache)
+MISSED_WINDOW = 60.0
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
@@ -261,6 +263,9 @@ class VehicleState:
     #: wall s of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
     interleaved: deque = field(default_factory=lambda: deque(maxlen=TWO_CLOCKS_TIMES))
     two_clocks_wall: float | None = None   # wall s its telemetry was last seen on two clocks
+    bearings_missed: int = 0          # its bearings lost in transit that its sensor's cache no longer held
+    missed_wall: float | None = None  # wall s the last of them was found missing
+    catching_up: bool = False         # its newest frame came late (one of an outage's, recovered or queued)
     suspect: list = field(default_factory=list)   # (Bearing, Unix stamp) that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
@@ -398,13 +403,22 @@ class VehicleControl:
     """The link and mission controller (mixed into ServiceCore; uses its vehicles,
     journal, estimator, outputs and encoder)."""
 
-    def handle_mavlink(self, vehicle: int, msg: Any, now: float) -> None:
+    def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False) -> None:
         """A parsed MAVLink message from ``vehicle``'s link: counted by type, then its
-        telemetry value (bridges.autopilot.decode) drives the vehicle's state."""
+        telemetry value (bridges.autopilot.decode) drives the vehicle's state. ``late``: the
+        frame was sent well before it came (:attr:`MavlinkLink.late`: after an outage the
+        outage's frames come first, oldest first, from the vehicle's cache or queued on the
+        way); the vehicle is judged on it in order, but configured and commanded again only
+        once its frames are live (a GUIDED early in the burst is not its state now when an
+        operator's MANUAL follows in it)."""
         vs = self.vehicles.get(vehicle)
         if vs is None:
             self.counters["mavlink.unknown_vehicle"] += 1
             return
+        if msg.get_srcSystem() == vehicle:
+            vs.catching_up = late
+            if late:
+                self.counters["mavlink.late"] += 1
         if msg.get_srcSystem() != vehicle:
             self.counters["mavlink.wrong_system"] += 1
             if len(vs.other_systems) < MAX_OTHER_SYSTEMS:   # shown while the service waits for it
@@ -833,8 +847,8 @@ class VehicleControl:
     def _configure(self, vs: VehicleState, now: float) -> None:
         """Toward GUIDED and armed: observe, and command only a vehicle the service
         controls while the mission runs (a ground station's choice stands otherwise)."""
-        if not vs.clock_checked or self.input_behind:
-            return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up
+        if not vs.clock_checked or self.input_behind or vs.catching_up:
+            return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up (also on its frames)
         if vs.own_change is not None:
             if self._waited(vs.own_change[2], now) <= self.config.heartbeat_timeout:
                 return   # its own HOLD (or disarm) is on the way: the last heartbeat predates it
