@@ -243,7 +243,8 @@ def test_mission_over_mtls_and_peers_without_the_ca_cannot_join(tmp_path, pki):
         assert ok_link.wait_for_peer(5)
         assert keep_sending([ok_link], lambda link: _change_speed(link.mav, 0.75), 5,
                             until=lambda: sim.rover.speed_override == 0.75)
-        assert inbox.count(ROGUE_SYSID) >= 1
+        # the inbox is another subscriber of the SITL's session: its callback may come just after the rover's
+        assert wait_until(lambda: inbox.count(ROGUE_SYSID) >= 1, 5)
     finally:
         for link in links:
             link.close()
