@@ -161,14 +161,19 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if any(now - self._diagnosed.get(k, -math.inf) >= self.diagnostics_interval for k in self._suppressed):
             self.publish_diagnostics()
 
-    def diagnostics(self) -> Diagnostics:
+    def all_counters(self) -> dict[str, int]:
+        """The counters diagnostics carries: the service's own, the graph estimator's and
+        every ``counter_sources``' (without building the message)."""
         counters = dict(self.counters)
         for name in ("outliers", "restarts", "resolves", "regates", "qr_switches"):   # the graph estimator's own counts
             if getattr(self.est, name, 0):
                 counters[f"estimator.{name}"] = int(getattr(self.est, name))
         for source in self.counter_sources:
             counters.update(source())
-        return Diagnostics(counters=counters, last_rejections=list(self.rejections), component="service",
+        return counters
+
+    def diagnostics(self) -> Diagnostics:
+        return Diagnostics(counters=self.all_counters(), last_rejections=list(self.rejections), component="service",
                            time=time.time(), suppressed=dict(self._suppressed))
 
     def publish_diagnostics(self) -> None:

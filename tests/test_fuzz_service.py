@@ -17,6 +17,7 @@ import json
 import math
 import time
 from collections import Counter
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -124,14 +125,20 @@ class Rig:
         self.accepted = (self.accepted + [b.to_bytes()])[-8:]
 
     def fingerprint(self) -> tuple:
-        core = self.core
+        """The state a bad input must leave alone. The journal: nothing sent to its writer
+        (a write is pending, deferred or appended); the SQLite file's own count is compared
+        once a batch (:func:`batch`), a round trip to the writer per input being most of
+        the cost of an input."""
+        core, j = self.core, self.journal
         vs = core.vehicles[1]
-        return (self.journal.count(), len(core.est.bearings), id(core.snapshot), len(core._staged),
+        return ((j.appended, j.deferred, len(j._pending)), len(core.est.bearings), id(core.snapshot), len(core._staged),
                 tuple(len(v.held) for v in core.vehicles.values()), tuple(vs.telemetry[-1]), len(vs.telemetry),
                 vs.yaw, vs.mode, vs.armed, vs.link, core.config, core.mission, vs.last_bearing_time)
 
-    def counted(self) -> int:
-        c = self.core.diagnostics().counters
+    def counted(self, counters: dict[str, int] | None = None) -> int:
+        """Refusals counted so far: in ``counters`` (a diagnostics message's), else in the
+        counters diagnostics would carry (without building the message per input)."""
+        c = self.core.all_counters() if counters is None else counters
         return sum(n for k, n in c.items() if k.startswith(("rejected.", "link.")) or k in COUNTED)
 
 
@@ -142,6 +149,16 @@ def rig(tmp_path, zenoh_session):
         yield r
     finally:
         r.close()
+
+
+@contextmanager
+def batch(rig: Rig, specs):
+    """A batch of bad inputs (each through :func:`check_bad`): the journal's SQLite file has
+    the rows it had, and a diagnostics message counts every refusal of the batch."""
+    rows, counted = rig.journal.count(), rig.counted()
+    yield
+    assert rig.journal.count() == rows, specs
+    assert rig.counted(rig.core.diagnostics().counters) - counted == rig.counted() - counted >= len(specs), specs
 
 
 def check_bad(rig: Rig, key: str, apply, spec, exactly_one: bool = True) -> None:
@@ -292,9 +309,10 @@ def test_fuzz_bearing_key(rig, nightly):
     @fuzz_settings(nightly)
     @given(st.lists(bearing_spec, min_size=BATCH, max_size=BATCH))
     def run(specs):
-        for spec in specs:
-            key_vehicle, payload = bearing_payload(rig, spec)
-            check_bad(rig, "bearing", lambda: rig.core.handle_bearing_payload(key_vehicle, payload, rig.now), spec)
+        with batch(rig, specs):
+            for spec in specs:
+                key_vehicle, payload = bearing_payload(rig, spec)
+                check_bad(rig, "bearing", lambda: rig.core.handle_bearing_payload(key_vehicle, payload, rig.now), spec)
         rig.valid_bearing()
 
     run()
@@ -372,9 +390,10 @@ def test_fuzz_mavlink_out_key(rig, nightly):
     @fuzz_settings(nightly)
     @given(st.lists(mavlink_spec, min_size=BATCH, max_size=BATCH))
     def run(specs):
-        for spec in specs:
-            data, one = mavlink_frame(rig, spec)
-            check_bad(rig, "mavlink/out", lambda: rig.feed(data), spec, exactly_one=one)
+        with batch(rig, specs):
+            for spec in specs:
+                data, one = mavlink_frame(rig, spec)
+                check_bad(rig, "mavlink/out", lambda: rig.feed(data), spec, exactly_one=one)
         rig.valid_bearing()   # a valid position sample, then a bearing at it
 
     run()
@@ -450,10 +469,11 @@ def test_fuzz_config_queryable(rig, nightly):
     @fuzz_settings(nightly)
     @given(st.lists(config_spec, min_size=BATCH, max_size=BATCH))
     def run(specs):
-        for spec in specs:
-            payload = config_payload(spec)
-            reply = check_bad(rig, "config", lambda: rig.core.request("config", payload), spec)
-            assert reply["ok"] is False and reply["error"], spec
+        with batch(rig, specs):
+            for spec in specs:
+                payload = config_payload(spec)
+                reply = check_bad(rig, "config", lambda: rig.core.request("config", payload), spec)
+                assert reply["ok"] is False and reply["error"], spec
         n = rig.journal.count()
         cand = 8 + next(values) % 1000
         reply = rig.core.request("config", json.dumps({"candidates": cand}).encode())
@@ -465,11 +485,13 @@ def test_fuzz_config_queryable(rig, nightly):
 
 
 def test_plan_candidates_past_one_a_degree_are_refused_counted_and_change_nothing(rig):
-    for bad in (MAX_SHOWN_CANDIDATES + 1, MAX_CANDIDATES):
-        payload = json.dumps({"plan_candidates": bad}).encode()
-        reply = check_bad(rig, "config", lambda: rig.core.request("config", payload), bad)
-        assert reply["ok"] is False and f"0..{MAX_SHOWN_CANDIDATES}" in reply["error"]
-        assert "\n" not in reply["error"]
+    specs = (MAX_SHOWN_CANDIDATES + 1, MAX_CANDIDATES)
+    with batch(rig, specs):
+        for bad in specs:
+            payload = json.dumps({"plan_candidates": bad}).encode()
+            reply = check_bad(rig, "config", lambda: rig.core.request("config", payload), bad)
+            assert reply["ok"] is False and f"0..{MAX_SHOWN_CANDIDATES}" in reply["error"]
+            assert "\n" not in reply["error"]
     reply = rig.core.request("config", json.dumps({"plan_candidates": MAX_SHOWN_CANDIDATES}).encode())
     assert reply["ok"] is True and rig.core.config.plan_candidates == MAX_SHOWN_CANDIDATES
 
@@ -520,10 +542,11 @@ def test_fuzz_mission_queryable(rig, nightly):
     @fuzz_settings(nightly)
     @given(st.lists(mission_spec, min_size=BATCH, max_size=BATCH))
     def run(specs):
-        for spec in specs:
-            payload = mission_payload(spec)
-            reply = check_bad(rig, "mission", lambda: rig.core.request("mission", payload), spec)
-            assert reply["ok"] is False and reply["error"], spec
+        with batch(rig, specs):
+            for spec in specs:
+                payload = mission_payload(spec)
+                reply = check_bad(rig, "mission", lambda: rig.core.request("mission", payload), spec)
+                assert reply["ok"] is False and reply["error"], spec
         n = rig.journal.count()   # valid commands right after: each a transition, journaled
         assert rig.core.request("mission", b'{"command": "start"}')["mission"]["state"] == "running"
         reply = rig.core.request("mission", b'{"command": "stop"}')
