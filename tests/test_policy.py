@@ -4,6 +4,7 @@ comparison choosing the same heading from the same knowledge."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -265,17 +266,26 @@ def test_the_adaptive_family_approaches_then_plans_unguarded():
         knowledge_from_estimator(est, None, 1, rule, step=0.01, motion=MotionNoise(), bearing_std=0.1, steps_left=0)
 
 
+@functools.lru_cache(maxsize=None)
+def _paper_run(rule: str, run: int):
+    """paper-2016, graph estimator, guard off, seed 5, 120 steps, run ``run`` of ``rule``:
+    simulated once for this module (the identification-d runs every comparison below is
+    paired with are the same runs)."""
+    from robustloc.sim.compare_run import RunSpec, simulate_run
+
+    return simulate_run(RunSpec(PAPER, rule, "graph", run, 5, 120, guard=False))
+
+
 def test_adaptive_d_beats_identification_d():
     """paper-2016, graph estimator, guard off, 10 runs of 120 steps paired with
     identification-d (the same noise in run i), seed 5 (neither the development runs nor
     the measured ones): no run diverges, the paired Wilcoxon signed-rank test of the log
     error ratios rejects "no difference" (exact two-sided p < 0.01) and the median ratio
     is below 0.40, the issue's target."""
-    from robustloc.sim.compare_run import RunSpec, simulate_run
     from robustloc.sim.stats import paired_ratio, wilcoxon_signed_rank
 
-    err = {name: np.array([simulate_run(RunSpec(PAPER, name, "graph", run, 5, 120, guard=False)).rows[-1][9]
-                           for run in range(10)]) for name in ("adaptive-d", "identification-d")}
+    err = {name: np.array([_paper_run(name, run).rows[-1][9] for run in range(10)])
+           for name in ("adaptive-d", "identification-d")}
     assert np.all(np.isfinite(err["adaptive-d"])) and np.all(err["adaptive-d"] < 0.5), err
     ratio = paired_ratio(err["adaptive-d"], err["identification-d"])
     test = wilcoxon_signed_rank(np.log(ratio))
@@ -290,11 +300,9 @@ def test_the_expected_rules_need_no_guard(rule, standoff_steps):
     rule wins at least 10 of 12 (two-sided sign test p = 0.039), and expected-a never comes
     within the guard's standoff floor (10 steps) of the source (expected-d does close in,
     docs/policy.md). Seed 5: neither the development runs nor the measured ones."""
-    from robustloc.sim.compare_run import RunSpec, simulate_run
-
     err = {}
     for name in (rule, "identification-d"):
-        res = [simulate_run(RunSpec(PAPER, name, "graph", run, 5, 120, guard=False)) for run in range(12)]
+        res = [_paper_run(name, run) for run in range(12)]
         err[name] = np.array([r.rows[-1][9] for r in res])
         if name == rule:
             closest = min(row[13] for r in res for row in r.rows)
