@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 from pathlib import Path
@@ -132,12 +133,10 @@ def test_a_unix_bearing_waits_for_system_time_then_maps_and_a_boot_bearing_in_un
         journal.close()
 
 
-@pytest.mark.parametrize("offset", [3600.0, -3600.0], ids=["sensor-clock-1h-ahead", "sensor-clock-1h-behind"])
-def test_a_unix_bearing_from_a_clock_an_hour_off_is_refused_naming_the_sensors_clock(tmp_path, offset):
-    """A sensor computer whose clock is an hour off the autopilot's GPS time (a time-zone
-    slip): its bearing is refused, and the one line says it was a Unix stamp, where that fell
-    on the vehicle's boot clock and that the sensor's clock is the suspect, not a late
-    bearing "out of order" or a boot time the sensor never sent."""
+@contextlib.contextmanager
+def _core_on_unix_time(tmp_path, unix: float):
+    """A ServiceCore for vehicle 1 that has heard its SYSTEM_TIME (Unix ``unix`` s at boot
+    time 2 s): (core, its pymavlink codec, a frame encoder)."""
     from test_policy import Outputs, _mav, _wire
 
     from robustloc.service.core import ServiceCore
@@ -147,8 +146,20 @@ def test_a_unix_bearing_from_a_clock_an_hour_off_is_refused_naming_the_sensors_c
     try:
         core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
         mav = _mav(1)
-        unix = 1.8e9
         core.handle_mavlink(1, _wire(mav, mav.system_time_encode(int(unix * 1e6), 2000)), 10.0)
+        yield core, mav, _wire
+    finally:
+        journal.close()
+
+
+@pytest.mark.parametrize("offset", [3600.0, -3600.0], ids=["sensor-clock-1h-ahead", "sensor-clock-1h-behind"])
+def test_a_unix_bearing_from_a_clock_an_hour_off_is_refused_naming_the_sensors_clock(tmp_path, offset):
+    """A sensor computer whose clock is an hour off the autopilot's GPS time (a time-zone
+    slip): its bearing is refused, and the one line says it was a Unix stamp, where that fell
+    on the vehicle's boot clock and that the sensor's clock is the suspect, not a late
+    bearing "out of order" or a boot time the sensor never sent."""
+    unix = 1.8e9
+    with _core_on_unix_time(tmp_path, unix) as (core, mav, _wire):
         for ms in (2000, 2100):
             core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(ms, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
         core.handle_bearing_payload(1, _bearing(unix + 0.05, "unix"), 10.0)   # in sync: accepted
@@ -160,8 +171,6 @@ def test_a_unix_bearing_from_a_clock_an_hour_off_is_refused_naming_the_sensors_c
         assert f"Unix time {unix + 0.08 + offset:.3f} s" in reason, reason
         assert "SYSTEM_TIME" in reason and "synchronised with the autopilot's GPS time" in reason, reason
         assert core.vehicles[1].bearing_refusal == reason
-    finally:
-        journal.close()
 
 
 def test_a_unix_bearing_that_waited_for_the_first_position_is_refused_in_the_sensors_terms(tmp_path):
@@ -169,17 +178,8 @@ def test_a_unix_bearing_that_waited_for_the_first_position_is_refused_in_the_sen
     (``bearing.before_position``); refused then for its time (the sensor's clock an hour
     behind), its one line names the Unix stamp it was sent with, as one refused at once does,
     not the boot time it was mapped to."""
-    from test_policy import Outputs, _mav, _wire
-
-    from robustloc.service.core import ServiceCore
-
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
-    journal = Journal(config.journal)
-    try:
-        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
-        mav = _mav(1)
-        unix = 1.8e9
-        core.handle_mavlink(1, _wire(mav, mav.system_time_encode(int(unix * 1e6), 2000)), 10.0)
+    unix = 1.8e9
+    with _core_on_unix_time(tmp_path, unix) as (core, mav, _wire):
         core.handle_bearing_payload(1, _bearing(unix - 3600.0, "unix"), 10.0)
         assert core.counters["bearing.before_position"] == 1 and core.counters["rejected.bearing"] == 0
         core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(2000, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
@@ -187,5 +187,3 @@ def test_a_unix_bearing_that_waited_for_the_first_position_is_refused_in_the_sen
         assert core.counters["rejected.bearing"] == 1
         assert reason.startswith(f"Unix time {unix - 3600.0:.3f} s predates vehicle 1's first position"), reason
         assert "synchronised with the autopilot's GPS time" in reason, reason
-    finally:
-        journal.close()
