@@ -28,6 +28,7 @@ after its outage could be stale, and the ground station sends again what it stil
 
 from __future__ import annotations
 
+import datetime
 import logging
 import queue
 import threading
@@ -63,6 +64,8 @@ FAST_PACKED = ("SET_POSITION_TARGET_LOCAL_NED",)
 OUT_CACHE = 4096
 #: s between the vehicle side's sequence heartbeats, by which the loss of its last frame is seen
 MISS_HEARTBEAT = 0.5
+#: period of the ground station side's queries for frames it has not received (declare_out_subscriber)
+RECOVERY_QUERY = datetime.timedelta(seconds=1.0)
 #: s a frame may come later than the link's least delay (now - its send stamp) and be live
 LATE_FRAME = 0.25
 #: s wall of frames all later than that before their delay is the link's new least (a clock of
@@ -123,9 +126,16 @@ class FrameDelay:
 def declare_out_subscriber(session: zenoh.Session, key: str, callback: Callable[[Any], None]) -> Any:
     """The ground station side's subscriber of ``/out``: frames a link dropped are fetched
     from the vehicle side's cache and delivered in order; no history at start. Frames of a
-    plain publisher (a foreign bridge) come as they are."""
+    plain publisher (a foreign bridge) come as they are.
+
+    Recovery by periodic queries (RECOVERY_QUERY s), not by the publisher's heartbeat: on the
+    first heartbeat of a publisher it has not heard yet, an advanced subscriber fetches the
+    publisher's whole cache, so a ground station started (or restarted) beside a running
+    vehicle was handed its last minute of frames, old heartbeats and modes first, as if they
+    were its state now. A gap is seen at the next frame (the vehicle streams), and fetched."""
     return zenoh.ext.declare_advanced_subscriber(
-        session, key, callback, recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+        session, key, callback, recovery=zenoh.ext.RecoveryConfig(periodic_queries=RECOVERY_QUERY),
+        subscriber_detection=True)
 
 
 def mav(source_system: int, source_component: int, dialect: str = "ardupilotmega") -> Any:

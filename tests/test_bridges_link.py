@@ -205,3 +205,30 @@ def test_frame_delay_tells_an_outages_frames_from_live_ones_and_takes_a_stepped_
         assert d.late(t - 10.0 - offset, t)
     assert not d.late(t + 0.5 - 10.0 - offset, t + 0.5)
     assert not d.late(t + 1.0 - 10.0 - offset, t + 1.0)
+
+
+def test_a_ground_station_started_beside_a_running_vehicle_gets_none_of_its_old_frames(zenoh_pair):
+    """The vehicle side caches its frames for a ground station that missed some; one that
+    starts (or restarts) beside it must not be handed that cache: its old heartbeats would
+    read as the vehicle's state now. Several of the publisher's sequence heartbeats pass
+    before the first live frame (a restarted service meets them first under load)."""
+    from robustloc.bridges.mavlink_link import MISS_HEARTBEAT
+
+    vehicle = MavlinkLink(zenoh_pair.a, 1, side="vehicle", source_system=1, source_component=1)
+    try:
+        for ms in range(50):   # frames no ground station heard, kept in the vehicle's cache
+            vehicle.send(vehicle.mav.system_time_encode(0, ms))
+        gcs = MavlinkLink(zenoh_pair.b, 1, side="gcs", source_system=255, source_component=190)
+        try:
+            heard: list[int] = []
+            gcs.add_callback(lambda msg: heard.append(msg.time_boot_ms))
+            # publisher detection and several sequence heartbeats: when the whole cache would come
+            assert gcs.wait_for_peer(10)
+            threading.Event().wait(4 * MISS_HEARTBEAT)
+            vehicle.send(vehicle.mav.system_time_encode(0, 1000))   # a live frame
+            assert wait_until(lambda: 1000 in heard, 10), heard
+            assert heard == [1000], heard
+        finally:
+            gcs.close()
+    finally:
+        vehicle.close()
