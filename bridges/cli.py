@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -19,6 +18,7 @@ from robustloc.bridges.router import ENDPOINT_ROLES, UdpRouter
 from robustloc.bridges.signing import PayloadKeys
 from robustloc.bridges.zenoh_session import add_zenoh_arguments, open_session, settings_from_args
 from robustloc.errors import ConfigError, InputError
+from robustloc.signals import restore_signals, stop_on_signals
 
 if TYPE_CHECKING:
     from robustloc.bridges.vision import VisionBridge
@@ -71,15 +71,11 @@ def _common(parser: argparse.ArgumentParser) -> None:
 
 def _wait_for_stop(duration: float, stop: threading.Event | None = None) -> None:
     stop = stop or threading.Event()
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    previous = stop_on_signals(stop)
     try:
         stop.wait(duration if duration > 0 else None)
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore_signals(previous)
 
 
 def run_udp(args: argparse.Namespace, stop: threading.Event | None = None,

@@ -6,7 +6,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import signal
 import sys
 import threading
 import tomllib
@@ -34,6 +33,7 @@ from robustloc.service.api import health_gist, health_text
 from robustloc.service.foxglove import FAN_CANDIDATES, add_foxglove_arguments, run_view, view_from_args
 from robustloc.service.foxglove import layout as foxglove_layout
 from robustloc.service.foxglove import subscribe as subscribe_view
+from robustloc.signals import restore_signals, stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -263,17 +263,11 @@ def warn_replayed(replayed: Replayed, config: str | None, journal: str, command:
 def _stop_on_signals() -> tuple[threading.Event, dict]:
     """An event set by SIGTERM or SIGINT, and the handlers it replaced (_restore_signals)."""
     stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
-    return stop, {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    return stop, stop_on_signals(stop, note=True)
 
 
 def _restore_signals(old: dict) -> None:
-    for s, h in old.items():
-        signal.signal(s, h)
+    restore_signals(old)
 
 
 def run_router(args: argparse.Namespace) -> int:

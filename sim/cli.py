@@ -6,7 +6,6 @@ import argparse
 import contextlib
 import logging
 import math
-import signal
 import threading
 from typing import Any
 
@@ -14,6 +13,7 @@ from robustloc.bridges import keys
 from robustloc.bridges.signing import SigningConfig
 from robustloc.bridges.zenoh_session import add_zenoh_arguments, describe, open_session, settings_from_args
 from robustloc.errors import ConfigError, InputError
+from robustloc.signals import restore_signals, stop_on_signals
 from robustloc.sim.scenarios import PRESETS, RUNNABLE_CASES, load_scenario
 from robustloc.sim.sitl import LOCKSTEP_TICK_US, SitlConfig, SitlVehicle
 
@@ -105,10 +105,7 @@ def run(args: argparse.Namespace) -> int:
         vehicle = SitlVehicle(scenario, config, session=session, signing=signing)
         logger.info("sim: vehicle %d, scenario %s, %s, seed %s (noise entropy %s)", args.vehicle, scenario.name,
                     "lockstep" if args.lockstep else "realtime", vehicle.rover.seed, vehicle.rover.seed_sequence.entropy)
-        previous = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, lambda *_: stop.set())
+        previous = stop_on_signals(stop)
         try:
             with vehicle:
                 start = vehicle.rover.scenario.start   # a fleet's scenario: this vehicle's
@@ -121,6 +118,5 @@ def run(args: argparse.Namespace) -> int:
                       f"{where}; Ctrl-C to stop", flush=True)
                 stop.wait(args.duration)
         finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+            restore_signals(previous)
     return 0
