@@ -477,10 +477,12 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if self._suppressed:
             self.publish_suppressed()
         for vs in self.vehicles.values():
-            heard = None if vs.hb_wall is None else max(vs.hb_wall, self.heard.get(vs.vehicle, -math.inf))
+            # its last heartbeat's arrival (the transport's stamp), not when the worker took it:
+            # a heartbeat that queued behind a backlog was heard when it arrived
+            heard = None if vs.hb_wall is None else self.heard.get(vs.vehicle, vs.hb_wall)
             if heard is not None and vs.link not in (Link.LOST, Link.REBOOTED) and \
                     self._waited(heard, now) > self.config.heartbeat_timeout:
-                vs.link, vs.configure_commands = Link.LOST, 0
+                vs.link, vs.configure_commands, vs.lost_heard = Link.LOST, 0, heard
                 self.counters["vehicle.heartbeat_lost"] += 1
                 self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - heard:.1f} s: "
                                        "commanding stopped")

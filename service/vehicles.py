@@ -180,6 +180,8 @@ class VehicleState:
     control: Control = Control.SERVICE
     control_reason: str = ""
     hb_wall: float | None = None
+    #: the arrival (the transport's stamp) of the last heartbeat before its link was judged lost
+    lost_heard: float | None = None
     mode: int | None = None
     armed: bool = False
     last_command_wall: float = -math.inf
@@ -614,6 +616,13 @@ class VehicleControl:
         if not hb.from_autopilot:
             return
         vehicle = vs.vehicle
+        arrived = self.heard.get(vehicle)
+        if vs.link == Link.LOST and arrived is not None and vs.lost_heard is not None and arrived <= vs.lost_heard:
+            # it arrived before the verdict and queued behind a backlog: not the link back, and
+            # its mode is not taken either (the heartbeat that brings the link back is judged
+            # against the mode known before the loss, as after any outage)
+            self.counters["vehicle.heartbeat_before_lost"] += 1
+            return
         vs.hb_wall = now
         if vs.origin_wall is None:
             vs.origin_wall = now

@@ -54,6 +54,20 @@ def wait_until(predicate: Callable[[], Any], timeout: float = 5.0, interval: flo
         time.sleep(interval)
 
 
+def wait_progressing(count: Callable[[], float], target: float, stall: float = 60.0, interval: float = 0.05) -> bool:
+    """Wait until ``count()`` reaches ``target``, for as long as it keeps rising: False once it
+    has not risen for ``stall`` s (work that a loaded machine slows but that must not stop)."""
+    last, moved = count(), time.monotonic()
+    while last < target:
+        time.sleep(interval)
+        now = count()
+        if now > last:
+            last, moved = now, time.monotonic()
+        elif time.monotonic() - moved > stall:
+            return False
+    return True
+
+
 def pipe_so_far(pipe) -> str:
     """What a child process has written to ``pipe`` so far, without waiting for more (for an
     assertion's message: a blocking read of a live child's stderr would hang the test)."""

@@ -17,7 +17,8 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from conftest import ZenohPair, free_port, journal_event_count, open_zenoh_pair, query_json, wait_until
+from conftest import (ZenohPair, free_port, journal_event_count, open_zenoh_pair, query_json, wait_progressing,
+                      wait_until)
 from test_faults_reboot import Rovers
 
 from robustloc.bridges import keys
@@ -117,7 +118,9 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
             watcher.start()
             for p in payloads:
                 pub.put(p)
-            assert wait_until(lambda: c["bearing.accepted"] - accepted >= BURST, 120), c["bearing.accepted"] - accepted
+            # as long as it drains (a loaded machine slows it); a count that stops is bearings lost
+            assert wait_progressing(lambda: c["bearing.accepted"] - accepted, BURST, stall=60), \
+                c["bearing.accepted"] - accepted
             watching.set()
             watcher.join(5)
             assert saw_behind.is_set(), "the service was never behind: nothing tested"
@@ -202,7 +205,10 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
                                        repr(math.atan2(src[1] - vs.belief[1], src[0] - vs.belief[0]))],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
             assert sensor.stdout.readline().strip() == "flooding"
-            assert wait_until(lambda: svc.behind_until() == math.inf, 60), "the flood never filled the queue"
+            # behind and pushing back (the queue full: a callback waited for room), not only
+            # a batch and more queued: a loaded machine's flooder takes longer to fill it
+            assert wait_until(lambda: svc.pushed_back > 0 and svc.behind_until() == math.inf, 120), \
+                "the flood never filled the queue"
             c = svc.core.counters
             assert c["vehicle.heartbeat_lost"] == 0
             behind_while_silent = []
@@ -239,6 +245,15 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
                                                                            svc.loop_gap_max, gap)
             assert sum(behind_while_silent) > len(behind_while_silent) / 2, "the flood did not hold the service behind"
             assert svc.pushed_back > 0 and svc.dropped == 0
+            # the flood ends: the heartbeats that queued behind it before the verdict do not
+            # bring the link back (the vehicle is still silent), one after it does
+            sensor.stdin.close()
+            assert wait_until(lambda: svc.behind_until() != math.inf and svc._queue.empty(), 120), "never caught up"
+            assert vs.link == "lost" and c["vehicle.heartbeat_back"] == 0, (vs.link, c["vehicle.heartbeat_back"],
+                                                                            c["vehicle.heartbeat_before_lost"])
+            assert c["vehicle.heartbeat_lost"] == 1
+            beating.set()
+            assert wait_until(lambda: c["vehicle.heartbeat_back"] == 1 and vs.link != "lost", 20)
     finally:
         stop.set()
         beats.join(10)
