@@ -52,6 +52,10 @@ KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission"
 WRITER = Path(__file__).with_name("journal_writer.py")
 OPEN_TIMEOUT = 30.0     # s for the writer process to start and open the database
 CLOSE_TIMEOUT = 30.0    # s for it to checkpoint and exit
+#: events one read of :meth:`JournalReads.events` takes at a time: a long journal (72 000
+#: steps an hour at 20 Hz, 1.5 KB an event parsed) is never held whole, by the reader nor
+#: by the writer process that answers a :class:`Journal`'s query
+EVENTS_PAGE = 4096
 
 
 def _cpu_probe():
@@ -125,11 +129,22 @@ class JournalReads:
     each runs its SQL through its own ``_query``)."""
 
     def events(self, kinds: tuple[str, ...] | None = None) -> Iterator[JournalEvent]:
-        """Every durable event in sequence order (optionally only ``kinds``)."""
-        for seq, kind, vehicle, payload, wall in self._query("SELECT seq, kind, vehicle, payload, wall FROM events "
-                                                             "ORDER BY seq"):
-            if kinds is None or kind in kinds:
+        """Every durable event in sequence order (optionally only ``kinds``), read
+        EVENTS_PAGE at a time (each page its own query, after the last seq read: rows are
+        only ever appended, so the pages follow on without a gap or a repeat)."""
+        if kinds is not None and not kinds:
+            return
+        where = "" if kinds is None else f" AND kind IN ({', '.join('?' * len(kinds))})"
+        sql = f"SELECT seq, kind, vehicle, payload, wall FROM events WHERE seq > ?{where} ORDER BY seq LIMIT ?"
+        after = -(1 << 63)   # below any seq SQLite gives
+        while True:
+            page = EVENTS_PAGE
+            rows = self._query(sql, (after, *(kinds or ()), page))
+            for seq, kind, vehicle, payload, wall in rows:
                 yield JournalEvent(seq, kind, vehicle, json.loads(payload), wall)
+            if len(rows) < page:
+                return
+            after = rows[-1][0]
 
     def first(self, kind: str) -> JournalEvent | None:
         """The earliest durable event of ``kind`` (None if there is none)."""
@@ -139,6 +154,10 @@ class JournalReads:
             return None
         seq, kind, vehicle, payload, wall = rows[0]
         return JournalEvent(seq, kind, vehicle, json.loads(payload), wall)
+
+    def empty(self) -> bool:
+        """Whether the journal holds no durable event (one row looked up, not counted)."""
+        return not self._query("SELECT 1 FROM events LIMIT 1")
 
     def count(self, kind: str | None = None) -> int:
         if kind is None:

@@ -195,23 +195,27 @@ class Recovery:
     def _restore(self) -> None:
         """Rebuild from an existing journal: estimator, per-vehicle poses and steps, the
         runtime config, the mission state and each vehicle's last unfinished target."""
-        events = list(self.journal.events())
         asked = self.config.with_mission(self.mission_model)
         self.overridden: dict[str, tuple[str, str]] = {}
-        self.restored_events = len(events)   # service/state's journal events: these + those appended since
+        self.restored_events = 0   # service/state's journal events: these + those appended since
         self.joined: list[int] = []   # vehicles this start adds to the journal's mission
-        if not events:
+        if self.journal.empty():
             self._build_from(asked)
             self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "start",
                                            "estimator": self.config.estimator_dict()})
             return
-        self.joined = _check_vehicle_set(events, asked.vehicles, self.journal.path)
-        self._build_from(journaled_estimator_config(events, asked, where=f"journal {self.journal.path}"))
+        # the journal is read as it is replayed, a page at a time (never held whole): first
+        # the checks that may refuse the restart before anything is built, then the replay
+        self.joined = _check_vehicle_set(self.journal.events(("vehicle", "bearing")), asked.vehicles,
+                                         self.journal.path)
+        self._build_from(journaled_estimator_config(self.journal.events(("config",)), asked,
+                                                    where=f"journal {self.journal.path}"))
         plan_from: dict[str, list[float]] = {}   # planning inputs of the last update ...
         planned: set[int] = set()                # ... and the vehicles planned after it
         completing: list[VehicleState] = []      # vehicles whose step the next update completes
         completed: list[VehicleState] = []       # ... and those the last update completed
-        for ev in events:
+        for ev in self.journal.events():
+            self.restored_events += 1
             p = ev.payload
             if ev.kind == "config":
                 if "config" not in p:   # a change refused when it was asked for: never applied
@@ -298,7 +302,7 @@ class Recovery:
         self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "restart",
                                        "estimator": self.config.estimator_dict()})
         log.info("restored from journal %s: %d events, %d bearings, mission %s", self.journal.path,
-                 len(events), len(self.est.bearings), self.mission)
+                 self.restored_events, len(self.est.bearings), self.mission)
 
     def _restore_link(self, vs: VehicleState, p: dict[str, Any]) -> None:
         """A journaled link fact of ``vs`` (:meth:`VehicleControl._link_fact`): ``ready`` (the
