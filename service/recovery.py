@@ -214,6 +214,7 @@ class Recovery:
         planned: set[int] = set()                # ... and the vehicles planned after it
         completing: list[VehicleState] = []      # vehicles whose step the next update completes
         completed: list[VehicleState] = []       # ... and those the last update completed
+        last_plans: dict[int, dict[str, Any]] = {}   # vehicle -> its last journaled plan
         for ev in self.journal.events():
             self.restored_events += 1
             p = ev.payload
@@ -255,7 +256,7 @@ class Recovery:
                 vs.target_shown = True
                 vs.phase, vs.plan_time = Phase.MOVING, float(p["time"])
                 vs.count_plan()
-                self.last_plan[v] = Plan.from_dict(p)
+                last_plans[v] = p   # made a Plan once, after the replay: only the last is kept
                 planned.add(v)
                 continue
             try:
@@ -284,6 +285,8 @@ class Recovery:
                     vs.steps += 1
                     vs.phase, vs.target, vs.plan_time = Phase.IDLE, None, None
                     completing.append(vs)
+        for v, p in last_plans.items():
+            self.last_plan[v] = Plan.from_dict(p)
         for vs in self.vehicles.values():
             if self.config.max_steps and vs.steps >= self.config.max_steps and vs.phase != Phase.OUT:
                 vs.phase = Phase.DONE
