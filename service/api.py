@@ -367,6 +367,10 @@ class ServiceApi:
             f"vehicle {v}: {vs.bearings_missed} bearing(s) lost in transit (no longer in its sensor's cache)"
             for v, vs in self.vehicles.items()
             if vs.missed_wall is not None and now - vs.missed_wall <= MISSED_WINDOW] + [
+            f"vehicle {v}: {vs.gap_bearings} bearing(s) refused, stamped in a gap of its telemetry "
+            "(its frames lost on the way)"
+            for v, vs in self.vehicles.items()
+            if vs.gap_wall is not None and now - vs.gap_wall <= MISSED_WINDOW] + [
             f"vehicle {v}: no bearings: held after {self.config.max_moves_without_bearing} moves without one"
             + self._refused_since(v) for v in blind] + (
             ["behind on its input (queue full, inputs held upstream)"] if behind else [])

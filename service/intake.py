@@ -8,8 +8,10 @@ time (Zenoh keys are not ordered against each other); an older one within
 ``reorder_window`` s is attached to the pose at its time; older than that it is refused
 with a counted reason. Bearings before a vehicle's first position wait (``early``), and
 those that come while its telemetry is behind its newest sample (a possible reboot) wait
-as ``suspect`` until that resolves. Accepted bearings are *staged*: journaled and applied
-by the next :meth:`ServiceCore.flush`.
+as ``suspect`` until that resolves. One whose time falls in a gap of the vehicle's
+telemetry (samples lost on the way, the vehicle moved meanwhile) is refused: its pose is
+not known. Accepted bearings are *staged*: journaled and applied by the next
+:meth:`ServiceCore.flush`.
 """
 
 from __future__ import annotations
@@ -206,7 +208,7 @@ class BearingIntake:
         # newest sample by up to that and wait up to twice it for the next; nothing is judged
         # while the service is behind on its input (the releasing sample may be queued)
         period = vs.telemetry_period() or UNKNOWN_TELEMETRY_PERIOD
-        wait, allowed = max(HOLD_TIMEOUT, 2.0 * period), HOLD_LEAD + period
+        wait, allowed = max(HOLD_TIMEOUT, 2.0 * period), _reach(vs)
         for wall, b in sorted(vs.held, key=lambda wb: wb[1].time):
             if b.time <= vs.telemetry_time + 1e-9 or force:
                 self._stage(vs, b)
@@ -232,7 +234,10 @@ class BearingIntake:
         """Accept a checked bearing: associate it with a pose and stage its journal events
         (odometry step if the vehicle moved, then the bearing); :meth:`flush` makes them
         durable in one transaction and only then applies them. ``key``: its
-        :func:`bearing_key`, if the caller has it."""
+        :func:`bearing_key`, if the caller has it. One whose time falls in a gap of the
+        vehicle's telemetry is refused instead (:meth:`_refuse_in_gap`)."""
+        if self._refuse_in_gap(vs, b):
+            return
         v = vs.vehicle
         vs.bearings_refused, vs.bearing_refusal = 0, ""
         if b.time < vs.pose_times[-1] - 1e-9:
@@ -262,12 +267,39 @@ class BearingIntake:
                     self.config.reorder_window)
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
 
+    def _refuse_in_gap(self, vs: VehicleState, b: Bearing) -> bool:
+        """Refuse ``b`` when its time falls in a gap of the vehicle's telemetry: the sample
+        before it is older than a telemetry period (+ HOLD_LEAD: :func:`_reach`, what a bearing
+        may lead the sample it goes onto by), a later one has come, and the vehicle moved in
+        between. The samples of the gap were lost on the way (a stall past Zenoh's lease
+        through a bridge that caches nothing) and never come, so its pose is not known: on
+        the sample before the gap it would sit where the vehicle was, not where it took it.
+        Counted (``bearing.in_telemetry_gap``), said on diagnostics and by health."""
+        gap = vs.telemetry_gap(b.time, _reach(vs), MIN_MOVE * max(self._step(), 1e-9))
+        if gap is None:
+            return False
+        (t0, x0, y0), (t1, x1, y1) = gap
+        self.counters["bearing.in_telemetry_gap"] += 1
+        vs.gap_bearings += 1
+        vs.gap_wall = self.clock()
+        self._refuse_bearing(b.vehicle,
+            f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s falls in a "
+            f"{_seconds(t1 - t0, 1)} s gap of its telemetry ({_seconds(t0)} s to {_seconds(t1)} s, "
+            f"{math.hypot(x1 - x0, y1 - y0):.3g} m apart): its pose is not known, refused")
+        return True
+
     def _register(self, vs: VehicleState, t: float, x: float, y: float) -> None:
         ev = {"vehicle": vs.vehicle, "start": [x, y, vs.yaw], "time": t}
         self.journal.append("vehicle", ev, vehicle=vs.vehicle)
         apply_event(self.est, ("vehicle", ev))
         vs.registered = True
         vs.start_poses(t, (x, y), self.history)
+
+
+def _reach(vs: VehicleState) -> float:
+    """s a bearing's time may lead the telemetry sample it goes onto: one telemetry period of
+    the vehicle (its own clock) + HOLD_LEAD of jitter."""
+    return HOLD_LEAD + (vs.telemetry_period() or UNKNOWN_TELEMETRY_PERIOD)
 
 
 def _unix_clock_hint(b: Bearing) -> str:

@@ -94,7 +94,8 @@ REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered bur
 #: one SYSID_THISMAV (a live stream is never reordered so; a re-delivered burst falls behind once)
 TWO_CLOCKS_TIMES = 3
 TWO_CLOCKS_WINDOW = 10.0
-#: s of wall time health names bearings of a vehicle lost in transit (beyond its sensor's cache)
+#: s of wall time health names bearings of a vehicle lost in transit (beyond its sensor's cache),
+#: or refused for a time in a gap of its telemetry (its frames lost on the way)
 MISSED_WINDOW = 60.0
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
@@ -265,6 +266,8 @@ class VehicleState:
     two_clocks_wall: float | None = None   # wall s its telemetry was last seen on two clocks
     bearings_missed: int = 0          # its bearings lost in transit that its sensor's cache no longer held
     missed_wall: float | None = None  # wall s the last of them was found missing
+    gap_bearings: int = 0             # its bearings refused for a time in a gap of its telemetry
+    gap_wall: float | None = None     # wall s the last of them was refused
     catching_up: bool = False         # its newest frame came late (one of an outage's, recovered or queued)
     suspect: list = field(default_factory=list)   # (Bearing, Unix stamp) that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
@@ -372,16 +375,38 @@ class VehicleState:
         restart of ours) the newest journaled pose."""
         return self.telemetry_time if self.telemetry else float(self.pose_times[-1]) if self.pose_times else -math.inf
 
-    def belief_at(self, t: float) -> tuple[float, float] | None:
-        """Believed (x, y) at vehicle time t: the newest telemetry sample at or before t
-        (scanned from the newest end: bearings are nearly always recent, so O(1))."""
-        if not self.telemetry:
-            return None
+    def samples_around(self, t: float) -> tuple[tuple | None, tuple | None]:
+        """The telemetry samples (t s, x, y) around vehicle time ``t``: the newest at or before
+        it and the one after that (None where there is none), scanned from the newest end
+        (bearings are nearly always recent, so O(1))."""
+        after = None
         for s in reversed(self.telemetry):
             if s[0] <= t + 1e-9:
-                return (s[1], s[2])
-        s = self.telemetry[0]
+                return s, after
+            after = s
+        return None, after
+
+    def belief_at(self, t: float) -> tuple[float, float] | None:
+        """Believed (x, y) at vehicle time t: the newest telemetry sample at or before t (the
+        oldest one kept for a time before them all)."""
+        if not self.telemetry:
+            return None
+        before, after = self.samples_around(t)
+        s = before or after
         return (s[1], s[2])
+
+    def telemetry_gap(self, t: float, reach: float, still: float) -> tuple[tuple, tuple] | None:
+        """The samples (t s, x, y) around vehicle time ``t`` when it falls in a gap of the
+        vehicle's telemetry: the newest sample at or before it is more than ``reach`` s older,
+        a later one has come (the samples between were lost on the way: they never come
+        later, telemetry is taken in order), and the vehicle moved more than ``still`` m
+        between the two, so its position at ``t`` is not known. None otherwise."""
+        before, after = self.samples_around(t)
+        if before is None or after is None or t - before[0] <= reach:
+            return None
+        if math.hypot(after[1] - before[1], after[2] - before[2]) <= still:
+            return None   # it stood still over the gap: where it was is where it is
+        return before, after
 
     def to_dict(self, now: float) -> dict[str, Any]:
         return {

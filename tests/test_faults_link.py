@@ -377,6 +377,74 @@ def test_a_stall_past_the_zenoh_lease_mid_leg_the_arrival_bearing_completes_its_
         assert 0.5 * r < math.hypot(*o["displacement"]) < 1.5 * r, o
 
 
+class PlainOutPublisher:
+    """``mavlink/out`` as a foreign bridge publishes it: a plain Zenoh publisher, no cache to
+    recover from, no stamp to tell a late frame by (for :class:`mavlink_link.OutPublisher`)."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._publisher = session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
+
+    def put(self, frame: bytes) -> None:
+        self._publisher.put(frame)
+
+    def undeclare(self) -> None:
+        self._publisher.undeclare()
+
+
+def test_a_stall_past_the_lease_through_a_bridge_without_a_cache_refuses_the_bearing_of_the_gap(tmp_path, monkeypatch):
+    """As above, but the rover's ``mavlink/out`` is a plain publisher (a foreign bridge's): the
+    telemetry of the stall is lost for good, the bearing taken at the arrival in it comes
+    back from the sensor's cache. Its time falls in a gap of the telemetry: it is refused
+    (counted, a reason on diagnostics, a health line), not put on the pose before the stall
+    (where it went, 1.5 s of driving away, as a bearing of that pose); every bearing journaled
+    has a pose of its own at its time, and the mission goes on to its end."""
+    monkeypatch.setattr(mavlink_link, "OutPublisher", PlainOutPublisher)
+    steps, r = 6, PAPER.step
+    leg_s = 1.5
+    rig = LinkRig(tmp_path, steps, sitl_params=(("WP_SPEED", r / leg_s),), lockstep=False, lease_ms=1500,
+                  heartbeat_timeout=3.0, arrival_timeout=30.0, bearing_timeout=2.0)
+    diags: list[dict] = []
+    dsub = rig.a.declare_subscriber(keys.diagnostics("robustloc"), lambda s: diags.append(
+        json.loads(s.payload.to_bytes())))
+    try:
+        with Service(rig.config, session=rig.a) as svc:
+            rig.sitl.start()
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 2, 30)
+            legs = rig.sitl.state().legs_completed
+            assert wait_until(lambda: rig.sitl.state().moving and rig.sitl.state().legs_completed == legs, 10)
+            rig.proxy.stall()
+            t0 = time.monotonic()
+            assert wait_until(lambda: rig.sitl.state().legs_completed > legs, 2 * leg_s + 1), "no arrival in the stall"
+            assert wait_until(lambda: not list(rig.b.info.peers_zid()), 10), "the transport did not close"
+            assert wait_until(lambda: svc.core.vehicles[1].link == "lost", 5)
+            time.sleep(max(0.0, t0 + 5.0 - time.monotonic()))   # the stall lasts 5 s: a scenario, not a wait
+            rig.proxy.resume()
+            assert svc.wait(timeout=60), "mission did not finish after the link came back"
+            state = svc.core.state()
+            health = svc.core.health(worker_alive=True)
+    finally:
+        dsub.undeclare()
+        rig.close()
+    assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: steps}
+    counters = state["counters"]
+    assert counters.get("bearing.in_telemetry_gap", 0) == 1, {k: n for k, n in counters.items() if k.startswith("bearing")}
+    assert "vehicle 1: 1 bearing(s) refused, stamped in a gap of its telemetry (its frames lost on the way)" \
+        in health["reasons"]
+    refusals = [x["reason"] for d in diags for x in d["last_rejections"] if "gap of its telemetry" in x["reason"]]
+    assert refusals
+    with Journal(tmp_path / "journal.db") as j:
+        events = [(e.kind, e.payload) for e in j.events(("odometry", "bearing"))]
+    bearings = [p for k, p in events if k == "bearing"]
+    arrivals = [x for x in rig.truth if "bearing" in x]   # the arming look and each arrival
+    refused = [x for x in arrivals if x["time"] not in {b["time"] for b in bearings}]
+    assert len(refused) == 1 and f"timestamp {refused[0]['time']:.3f} s" in refusals[0], (refused, refusals)
+    assert len(bearings) == steps + 1 and [b["completes_step"] for b in bearings] == [False] + [True] * steps
+    odometry = [p for k, p in events if k == "odometry"]
+    # a pose of its own for each bearing, at its time (the one of the gap sat on the pose before it)
+    assert [o["time"] for o in odometry] == [b["time"] for b in bearings[1:]]
+    assert [b["pose_index"] for b in bearings] == list(range(steps + 1))
+
+
 def test_bearings_lost_past_the_sensors_cache_are_counted_and_named_by_health(tmp_path):
     """A sensor whose cache holds 4 bearings publishes 10 while its link is stalled past
     Zenoh's lease: the 4 newest come back, the 6 others cannot. The service counts them

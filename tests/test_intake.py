@@ -404,3 +404,46 @@ def test_a_vehicle_that_sends_one_position_and_nothing_else_is_registered_after_
         assert core.vehicles[1].registered and core.counters["vehicle.no_attitude"] == 1
     finally:
         journal.close()
+
+
+def test_a_bearing_stamped_in_a_gap_of_the_telemetry_is_refused_not_put_on_the_pose_before_it(tmp_path):
+    """The vehicle's telemetry (10 Hz, driving 1 cm a sample) jumps 5 s (its samples lost on
+    the way, a stall through a bridge without a cache): a bearing stamped in the gap, held
+    ahead of the telemetry or come after it, would go onto the sample before the gap, where
+    the vehicle no longer was. It is refused (counted, its reason, health), no pose moves;
+    one within a telemetry period of the sample before the gap, and one in a gap the vehicle
+    stood still across, are placed as usual."""
+    core, journal = _core(tmp_path)     # telemetry at 1.0 s, at (0, 0)
+    try:
+        mav = _mav(1)
+
+        def position(t: float, x: float, wall: float) -> None:
+            core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), x, 0.0,
+                                                                              0, 0, 0, 0)), wall)
+        for k in range(1, 6):
+            position(1.0 + 0.1 * k, 0.01 * k, 10.0 + 0.1 * k)     # up to 1.5 s, at 5 cm
+        core.handle_bearing_payload(1, _b(1.55, 0.5, 1), 10.6)   # 0.05 s after the last sample: held
+        core.handle_bearing_payload(1, _b(3.0, 0.6, 2), 10.6)    # in the gap to come: held
+        assert core.counters["bearing.held"] == 2
+        position(6.5, 0.5, 10.7)                                  # 5 s later, 45 cm further
+        core.handle_bearing_payload(1, _b(4.0, 0.7, 3), 10.7)    # in the gap, come after it
+        core.flush(10.7)
+        assert core.counters["bearing.in_telemetry_gap"] == 2 and core.counters["rejected.bearing"] == 2
+        reason = core.rejections[-1]["reason"]
+        assert "timestamp 4.000 s falls in a 5.0 s gap of its telemetry (1.500 s to 6.500 s" in reason, reason
+        rows = [(e.payload["seq"], e.payload["time"]) for e in journal.events(("bearing",))]
+        assert rows == [(1, 1.55)], rows
+        assert [e.payload["time"] for e in journal.events(("odometry",))] == [1.55]
+        health = core.health(True)
+        assert "vehicle 1: 2 bearing(s) refused, stamped in a gap of its telemetry (its frames lost on the way)" \
+            in health["reasons"] and health["status"] == "degraded"
+        assert health["bearings_refused"][1]["since_accepted"] == 2
+        # standing still across a gap: where it was is where it is
+        position(6.6, 0.51, 10.8)
+        position(12.0, 0.51, 10.9)
+        core.handle_bearing_payload(1, _b(9.0, 0.8, 4), 10.9)
+        core.flush(10.9)
+        assert [e.payload["seq"] for e in journal.events(("bearing",))] == [1, 4]
+        assert core.counters["bearing.in_telemetry_gap"] == 2
+    finally:
+        journal.close()
