@@ -484,6 +484,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                 self.counters["vehicle.heartbeat_lost"] += 1
                 self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - heard:.1f} s: "
                                        "commanding stopped")
+            if vs.boot_like is not None:
+                self._judge_boot_like(vs, now)
             if vs.link == Link.CONFIGURING:
                 self._configure(vs, now)
             if not vs.registered and vs.first_position is not None and vs.link != Link.REBOOTED and \

@@ -22,8 +22,9 @@ Step of a vehicle (:class:`Phase`)::
 
 Control (:class:`Control`): the ground station always wins. A mode change, disarm or
 failsafe of a ready vehicle that the service did not command puts that vehicle in
-``paused-by-operator`` at once: journaled, counted, shown on ``service/mission`` and
-``service/health``; from then on the service sends it nothing (no mode, no arm, no
+``paused-by-operator`` at once (one that looks like a boot, disarmed out of GUIDED, once
+its clock shows it was no reboot, :attr:`VehicleState.boot_like`; nothing is sent
+meanwhile): journaled, counted, shown on ``service/mission`` and ``service/health``; from then on the service sends it nothing (no mode, no arm, no
 target) until ``{"command": "resume", "vehicle": N}``. The one configured exception,
 ``auto_resume_after_own_failsafe``, applies only to a failsafe's mode (FAILSAFE_MODES, still
 armed) seen when the service's link to the vehicle comes back (its heartbeat was lost, or
@@ -89,6 +90,9 @@ MAX_COORDINATE = 1e7    # m: |x|, |y| of LOCAL_POSITION_NED beyond this are impl
 MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (while the link is up)
 REBOOT_CONFIRM = 2.0    # s wall of telemetry only behind the newest sample before it counts as a reboot
 REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered burst is neither)
+#: s wall a change that looks like a boot (disarmed, out of GUIDED) waits for a telemetry sample
+#: to tell a reboot from a ground station's (or two of the vehicle's telemetry periods if longer)
+BOOT_LIKE_WAIT = 1.0
 #: telemetry that falls behind its newest sample and then goes on in order this many times within
 #: TWO_CLOCKS_WINDOW s of wall time comes from two clocks on one vehicle key: two autopilots with
 #: one SYSID_THISMAV (a live stream is never reordered so; a re-delivered burst falls behind once)
@@ -259,6 +263,10 @@ class VehicleState:
     #: telemetry, or one the report gate holds back
     resume_pending: bool = False
     back_since: float | None = None  # wall of the first of the samples on a restarted clock
+    #: a change the service did not make that looks like a boot (disarmed, out of GUIDED), seen
+    #: while its clock is not yet seen to go on: (the reason it is its operator's if it is not a
+    #: reboot, wall s); judged by the clock (:meth:`VehicleControl._judge_boot_like`)
+    boot_like: tuple[str, float] | None = None
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
     #: wall s of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
@@ -724,8 +732,16 @@ class VehicleControl:
             if not (own and self.config.auto_resume_after_own_failsafe):
                 where = ("" if not back else " while the service was down" if vs.back_after_restart
                          else " while its link was lost")
-                self._operator_takeover(vs, f"left GUIDED/armed (mode {vs.mode}, armed {vs.armed}) without a "
-                                            "command of the service" + where)
+                reason = (f"left GUIDED/armed (mode {vs.mode}, armed {vs.armed}) without a command of the "
+                          "service" + where)
+                if not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times):
+                    # what an autopilot's boot looks like (disarmed, its INITIAL_MODE): its clock
+                    # tells a reboot from a ground station's change; nothing is sent until it does
+                    # (no command before a telemetry sample in order, no on_complete action)
+                    vs.boot_like, vs.clock_checked = (reason, now), False
+                    self.counters["vehicle.boot_like_change"] += 1
+                else:
+                    self._operator_takeover(vs, reason)
         if self.mission == Mission.COMPLETED and vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED):
             # the mission is over (it never runs again): the link says what the vehicle is in
             vs.link = Link.READY if guided else Link.CONNECTED
@@ -766,6 +782,8 @@ class VehicleControl:
             self._went_on_after_falling_behind(vs, now)
         vs.back_since, vs.back_count = None, 0
         vs.telemetry.append((t, x, y))
+        if vs.boot_like is not None:   # its clock went on: no reboot, someone else's change
+            self._judge_boot_like(vs)
         if vs.suspect:   # the clock went on after all: check them as they came
             suspect, vs.suspect = vs.suspect, []
             for b, unix_time in suspect:
@@ -795,6 +813,20 @@ class VehicleControl:
                 vs.plan_time = None
         self._retry_withheld(vs, now)
         self._release_held(vs, now)
+
+    def _judge_boot_like(self, vs: VehicleState, now: float | None = None) -> None:
+        """Judge a change that looked like a boot (:attr:`VehicleState.boot_like`): with
+        ``now`` (a tick), only once BOOT_LIKE_WAIT s (or two telemetry periods) passed with no
+        telemetry sample at all since (none behind its newest either: that is a reboot being
+        confirmed, :meth:`_clock_back`); without, at once (a sample in order came: its clock went
+        on). Not a reboot, the change is its operator's, as any the service did not make."""
+        reason, wall = vs.boot_like
+        if now is not None and (vs.back_since is not None or self._waited(wall, now) <= max(
+                BOOT_LIKE_WAIT, 2.0 * vs.telemetry_period())):
+            return
+        vs.boot_like = None
+        if vs.link != Link.REBOOTED:
+            self._operator_takeover(vs, reason)
 
     def _went_on_after_falling_behind(self, vs: VehicleState, now: float) -> None:
         """Its telemetry is in order again after samples behind the newest. Again and again
@@ -859,6 +891,7 @@ class VehicleControl:
         if not stops:
             self.journal.append_many([fact])
         vs.link, vs.target, vs.arrival_time = Link.REBOOTED, None, None
+        vs.boot_like = None   # its boot's MANUAL (or INITIAL_MODE), disarmed: no operator's
         for b in [h for _w, h in vs.held] + [s for s, _unix in vs.suspect]:
             self.reject("bearing", f"vehicle {vs.vehicle} rebooted: bearing at {b.time:.3f} s not used", publish=False)
         vs.held, vs.suspect = [], []
@@ -990,8 +1023,11 @@ class VehicleControl:
         cmd = {"hold": SetMode(HOLD), "disarm": Arm(False), "rtl": SetMode(RTL)}.get(action)
         if cmd is None:
             return
+        # not one whose change awaits its clock's judgement (a reboot or an operator's: neither
+        # is the service's to act on)
         held = [vs for vs in self.vehicles.values()
-                if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING)]
+                if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING)
+                and vs.boot_like is None]
         why = f"on_complete {action}: {reason}"
         if held:   # one transaction for them all, before any is sent
             self.journal.append_many([("control", vs.vehicle, self._own_fact(vs, cmd, why)) for vs in held])

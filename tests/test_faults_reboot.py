@@ -12,16 +12,19 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from conftest import query_json, wait_until
+from pymavlink import mavutil
+
+from conftest import free_port, query_json, station_command, wait_until
 from robustloc.bridges import keys
+from robustloc.bridges import mavlink_link
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
-from robustloc.service.vehicles import REBOOT_CONFIRM
+from robustloc.service.vehicles import BOOT_LIKE_WAIT, REBOOT_CONFIRM
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
-from robustloc.sim.ardupilot import GUIDED
+from robustloc.sim.ardupilot import GUIDED, HOLD
 from test_faults_link import LinkRig
 from test_fuzz_service import FakeOutputs
 
@@ -82,6 +85,21 @@ class Rovers:
 
     def sent_to(self, v: int) -> list[str]:
         return [m.get_type() for vv, m in self.out.sent if vv == v]
+
+    def reboot(self, v: int, others=()) -> None:
+        """``v`` reboots: MANUAL, disarmed, its clock from 0, until the service takes it out
+        (``others``: vehicles whose heartbeats go on meanwhile)."""
+        self.t_ms[v] = 0
+        while self.core.vehicles[v].link != "rebooted":
+            assert self.t_ms[v] < 10_000, "the reboot was not seen"
+            self.heartbeat(v, MANUAL, armed=False)
+            for o in others:
+                self.heartbeat(o)
+            self.t_ms[v] += 250
+            self.position(v)
+            self.now += 0.25
+            self.core.tick(self.now)
+        assert self.t_ms[v] / 1000 >= REBOOT_CONFIRM
 
 
 def test_a_redelivered_burst_of_old_telemetry_is_counted_not_a_reboot(tmp_path):
@@ -220,6 +238,7 @@ def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_p
             assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30)
             assert rig.sitl.rover.time_ms >= 2500
             gcs = MavlinkLink(rig.a, 1, side="gcs", source_system=255, source_component=190)
+            before = list(svc.core.rejections)
             gcs.send(gcs.mav.command_long_encode(1, 1, mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0,
                                                  1, 0, 0, 0, 0, 0, 0))
             assert wait_until(lambda: rig.sitl.rover.reboots == 1, 5)
@@ -240,7 +259,12 @@ def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_p
             health = query_json(rig.b, keys.service_queryable("robustloc", "health"))
             assert health["mission"] == "stopped" and health["vehicles_rebooted"] == [1]
             assert "vehicle 1: rebooted, out of the mission" in health["reasons"]
+            assert health["vehicles_paused_by_operator"] == []
             counters = dict(svc.core.counters)
+            # the first thing said of the vehicle after the reboot is the reboot, not its boot-time
+            # MANUAL (disarmed) taken for an operator's
+            said = [r["reason"] for r in svc.core.rejections if r["key"] == "vehicle" and r not in before]
+            assert said and said[0].startswith("vehicle 1 rebooted (its clock went back"), said
     finally:
         if gcs is not None:
             gcs.close()
@@ -249,8 +273,12 @@ def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_p
     assert counters["rejected.bearing"] >= 1        # those it took after the reboot, each with a reason
     with Journal(tmp_path / "journal.db") as j:
         missions = [e.payload for e in j.events(("mission",))]
+        controls = [e.payload for e in j.events(("control",))]
         journaled = {e.payload["seq"] for e in j.events(("bearing",))}
     assert (missions[-1]["state"], missions[-1]["reason"]) == ("stopped", "every vehicle rebooted")
+    assert counters.get("vehicle.paused_by_operator", 0) == 0 and counters["vehicle.boot_like_change"] == 1
+    assert [p["control"] for p in controls] == ["service"] * len(controls), controls
+    assert controls[-1]["link"] == "rebooted"
     after = {seq for seq, n in readings if n == 1}
     assert after and not journaled & after     # no bearing taken after the reboot was used
 
@@ -279,3 +307,114 @@ def test_a_vehicle_that_rebooted_while_the_service_was_down_is_not_armed_on_rest
         assert out.sent == []          # never set to GUIDED or armed
     finally:
         journal.close()
+
+
+def test_a_boot_time_heartbeat_before_the_new_clocks_telemetry_is_the_reboots_not_an_operators(tmp_path):
+    """A rebooted autopilot's first heartbeat (MANUAL, disarmed) may come before any telemetry
+    on its new clock: the change looks like a boot, so nothing is sent and it is judged by the
+    clock; the samples from 0 that follow are the reboot, and the vehicle is only ever said
+    to have rebooted (no operator's pause, no on_complete HOLD at the mission's stop)."""
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        for _ in range(5):
+            rig.step(1)
+        n = len(rig.sent_to(1))
+        rig.now += 0.05
+        rig.heartbeat(1, MANUAL, armed=False)       # first, before any sample of the new clock
+        vs = rig.core.vehicles[1]
+        assert vs.control == "service" and vs.boot_like is not None
+        rig.reboot(1)
+        assert vs.link == "rebooted" and vs.control == "service" and vs.boot_like is None
+        assert rig.core.mission == "stopped"
+        assert rig.sent_to(1)[n:] == []              # no GUIDED, no arm, no HOLD
+        assert rig.core.counters.get("vehicle.paused_by_operator", 0) == 0
+        said = [r["reason"] for r in rig.core.rejections if r["key"] == "vehicle"]
+        assert said[0].startswith("vehicle 1 rebooted (its clock went back"), said
+    finally:
+        rig.journal.close()
+
+
+def test_an_operators_disarm_out_of_guided_that_looks_like_a_boot_still_pauses_the_vehicle(tmp_path):
+    """A ground station's MANUAL and disarm seen in one heartbeat look like a boot: the
+    vehicle is its operator's at the next telemetry sample in order (its clock went on), with
+    nothing sent to it meanwhile; a vehicle that sends no telemetry at all is its operator's
+    after BOOT_LIKE_WAIT s; a mission stopped meanwhile sends it no on_complete HOLD."""
+    rig = Rovers(tmp_path, vehicles=(1, 2))
+    try:
+        for _ in range(4):
+            rig.step(1)
+            rig.step(2)
+        n1, n2 = len(rig.sent_to(1)), len(rig.sent_to(2))
+        rig.now += 0.05
+        rig.heartbeat(1, MANUAL, armed=False)
+        v1 = rig.core.vehicles[1]
+        assert v1.boot_like is not None and v1.link == "configuring"
+        rig.core.tick(rig.now)
+        rig.t_ms[1] += 100
+        rig.now += 0.1
+        rig.position(1)                               # its clock goes on: no reboot
+        assert v1.control == "paused-by-operator" and v1.boot_like is None
+        assert v1.control_reason == "left GUIDED/armed (mode 0, armed False) without a command of the service"
+        # vehicle 2: the same change, then silence: its operator's after the wait, by the tick
+        rig.heartbeat(2, HOLD, armed=False)
+        v2 = rig.core.vehicles[2]
+        assert v2.boot_like is not None
+        assert rig.core.request("mission", b'{"command": "stop"}')["ok"]   # no HOLD for it: not the service's
+        rig.now += BOOT_LIKE_WAIT / 2
+        rig.core.tick(rig.now)
+        assert v2.control == "service"
+        rig.now += BOOT_LIKE_WAIT
+        rig.core.tick(rig.now)
+        assert v2.control == "paused-by-operator" and v2.boot_like is None
+        for _ in range(4):
+            rig.now += 1.0
+            rig.heartbeat(1, MANUAL, armed=False)
+            rig.heartbeat(2, HOLD, armed=False)
+            rig.t_ms[1] += 1000
+            rig.position(1)
+            rig.core.tick(rig.now)
+        assert rig.sent_to(1)[n1:] == [] and rig.sent_to(2)[n2:] == []
+        assert rig.core.counters["vehicle.paused_by_operator"] == 2
+        assert rig.core.counters["vehicle.boot_like_change"] == 2
+    finally:
+        rig.journal.close()
+
+
+def test_a_manual_and_disarm_while_the_link_was_lost_pause_the_sitl_rover_once_its_clock_goes_on(
+        tmp_path, monkeypatch):
+    """The real SITL rover driven by the service, a station on its own UDP link. The service's
+    link to the rover is cut, and the rover's frames of the cut are lost (a cache of one
+    frame, as from a bridge that caches nothing); meanwhile the station switches it to MANUAL
+    and disarms it. Back, its first heartbeat shows MANUAL, disarmed, as a boot's would: its
+    clock goes on, so it is its operator's, with nothing sent to it (a reboot would be said)."""
+    monkeypatch.setattr(mavlink_link, "OUT_CACHE", 1)
+    udp = free_port("udp")
+    rig = LinkRig(tmp_path, 0, lockstep=False, udp=(f"udpout:127.0.0.1:{udp}",))
+    station = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp}", source_system=255, source_component=190)
+    try:
+        with Service(rig.config, session=rig.a) as svc:
+            rig.sitl.start()
+            assert station.wait_heartbeat(timeout=10)
+            vs = svc.core.vehicles[1]
+            assert wait_until(lambda: vs.steps >= 2, 30), vs.to_dict(0.0)
+            rig.proxy.cut()
+            assert wait_until(lambda: vs.link == "lost", 25)
+            station_command(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
+            station_command(station, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
+            sent = (len(rig.targets), svc.core.counters["command.set_mode"], svc.core.counters["command.arm"])
+            rig.proxy.reopen()
+            assert wait_until(lambda: vs.control == "paused-by-operator", 30), (vs.to_dict(0.0), dict(svc.core.counters))
+            assert vs.control_reason == ("left GUIDED/armed (mode 0, armed False) without a command of the service "
+                                         "while its link was lost"), vs.control_reason
+            assert svc.core.counters["vehicle.boot_like_change"] == 1   # judged by its clock
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 3.0:   # the operator's choice stands: nothing from the service
+                rover = rig.sitl.state()
+                assert (rover.mode, rover.armed) == (MANUAL, False)
+                assert (len(rig.targets), svc.core.counters["command.set_mode"],
+                        svc.core.counters["command.arm"]) == sent
+                time.sleep(0.05)
+            assert vs.link != "rebooted" and svc.core.health(worker_alive=True)["vehicles_paused_by_operator"] == [1]
+    finally:
+        station.close()
+        rig.close()

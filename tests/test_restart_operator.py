@@ -13,7 +13,6 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL
 from robustloc.errors import ConfigError
 from robustloc.service.journal import Journal
-from robustloc.service.vehicles import REBOOT_CONFIRM
 from test_faults_reboot import Rovers
 
 
@@ -212,24 +211,9 @@ def test_a_vehicle_a_pilot_arms_in_a_pilots_mode_after_it_was_first_heard_is_its
         rig.journal.close()
 
 
-def _reboot(rig: Rovers, v: int, others=()) -> None:
-    """``v`` reboots: MANUAL, disarmed, its clock from 0, until the service takes it out."""
-    rig.t_ms[v] = 0
-    while rig.core.vehicles[v].link != "rebooted":
-        assert rig.t_ms[v] < 10_000, "the reboot was not seen"
-        rig.heartbeat(v, MANUAL, armed=False)
-        for o in others:
-            rig.heartbeat(o)
-        rig.t_ms[v] += 250
-        rig.position(v)
-        rig.now += 0.25
-        rig.core.tick(rig.now)
-    assert rig.t_ms[v] / 1000 >= REBOOT_CONFIRM
-
-
 def test_a_reboot_is_journaled_and_a_restart_keeps_the_vehicle_out(tmp_path):
     rig = _driven(tmp_path)
-    _reboot(rig, 1)
+    rig.reboot(1)
     assert rig.core.mission == "stopped"
     with_stop = [(e.kind, e.payload) for e in rig.journal.events(("control", "mission"))][-2:]
     assert [k for k, _p in with_stop] == ["control", "mission"] and with_stop[0][1]["link"] == "rebooted"
@@ -261,7 +245,7 @@ def test_a_reboot_is_journaled_and_a_restart_keeps_the_vehicle_out(tmp_path):
 
 def test_in_a_fleet_the_rebooted_vehicle_stays_out_after_a_restart_and_the_other_goes_on(tmp_path):
     rig = _driven(tmp_path, vehicles=(1, 2))
-    _reboot(rig, 2, others=(1,))
+    rig.reboot(2, others=(1,))
     assert rig.core.mission == "running"
     again = _restart(rig, tmp_path)
     again.t_ms[2] = 90_000   # its new clock is now past the old one (60 s)
