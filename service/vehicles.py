@@ -22,9 +22,9 @@ Step of a vehicle (:class:`Phase`)::
 
 Control (:class:`Control`): the ground station always wins. A mode change, disarm or
 failsafe of a ready vehicle that the service did not command puts that vehicle in
-``paused-by-operator`` at once (one that looks like a boot, disarmed out of GUIDED, once
-its clock shows it was no reboot, :attr:`VehicleState.boot_like`; nothing is sent
-meanwhile): journaled, counted, shown on ``service/mission`` and ``service/health``; from then on the service sends it nothing (no mode, no arm, no
+``paused-by-operator`` at once (one that looks like a boot, disarmed out of GUIDED after a
+silence, once its clock shows it was no reboot, :attr:`VehicleState.boot_like`; nothing is
+sent meanwhile): journaled, counted, shown on ``service/mission`` and ``service/health``; from then on the service sends it nothing (no mode, no arm, no
 target) until ``{"command": "resume", "vehicle": N}``. The one configured exception,
 ``auto_resume_after_own_failsafe``, applies only to a failsafe's mode (FAILSAFE_MODES, still
 armed) seen when the service's link to the vehicle comes back (its heartbeat was lost, or
@@ -93,6 +93,9 @@ REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered bur
 #: s wall a change that looks like a boot (disarmed, out of GUIDED) waits for a telemetry sample
 #: to tell a reboot from a ground station's (or two of the vehicle's telemetry periods if longer)
 BOOT_LIKE_WAIT = 1.0
+#: s without a heartbeat before one that can be an autopilot's first after its boot (it sends
+#: nothing while it boots; heartbeats come at 1 Hz)
+BOOT_SILENCE = 1.5
 #: telemetry that falls behind its newest sample and then goes on in order this many times within
 #: TWO_CLOCKS_WINDOW s of wall time comes from two clocks on one vehicle key: two autopilots with
 #: one SYSID_THISMAV (a live stream is never reordered so; a re-delivered burst falls behind once)
@@ -263,9 +266,10 @@ class VehicleState:
     #: telemetry, or one the report gate holds back
     resume_pending: bool = False
     back_since: float | None = None  # wall of the first of the samples on a restarted clock
-    #: a change the service did not make that looks like a boot (disarmed, out of GUIDED), seen
-    #: while its clock is not yet seen to go on: (the reason it is its operator's if it is not a
-    #: reboot, wall s); judged by the clock (:meth:`VehicleControl._judge_boot_like`)
+    #: a change the service did not make that looks like a boot (disarmed, out of GUIDED, in a
+    #: heartbeat after BOOT_SILENCE s without one or with its telemetry behind its newest):
+    #: (the reason it is its operator's if it is not a reboot, wall s); judged by its clock
+    #: (:meth:`VehicleControl._judge_boot_like`)
     boot_like: tuple[str, float] | None = None
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
@@ -647,6 +651,8 @@ class VehicleControl:
         if not hb.from_autopilot:
             return
         vehicle = vs.vehicle
+        # an autopilot is silent while it boots: only a heartbeat after a silence can be its first
+        silent = vs.hb_wall is None or now - vs.hb_wall > BOOT_SILENCE
         vs.hb_wall = now
         if vs.origin_wall is None:
             vs.origin_wall = now
@@ -734,8 +740,10 @@ class VehicleControl:
                          else " while its link was lost")
                 reason = (f"left GUIDED/armed (mode {vs.mode}, armed {vs.armed}) without a command of the "
                           "service" + where)
-                if not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times):
-                    # what an autopilot's boot looks like (disarmed, its INITIAL_MODE): its clock
+                if not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times) and (
+                        silent or vs.back_since is not None):
+                    # what an autopilot's first heartbeat after its boot looks like (disarmed, its
+                    # INITIAL_MODE), after a silence or with its telemetry gone back: its clock
                     # tells a reboot from a ground station's change; nothing is sent until it does
                     # (no command before a telemetry sample in order, no on_complete action)
                     vs.boot_like, vs.clock_checked = (reason, now), False

@@ -319,7 +319,7 @@ def test_a_boot_time_heartbeat_before_the_new_clocks_telemetry_is_the_reboots_no
         for _ in range(5):
             rig.step(1)
         n = len(rig.sent_to(1))
-        rig.now += 0.05
+        rig.now += 2.0                              # silent while it boots
         rig.heartbeat(1, MANUAL, armed=False)       # first, before any sample of the new clock
         vs = rig.core.vehicles[1]
         assert vs.control == "service" and vs.boot_like is not None
@@ -335,17 +335,25 @@ def test_a_boot_time_heartbeat_before_the_new_clocks_telemetry_is_the_reboots_no
 
 
 def test_an_operators_disarm_out_of_guided_that_looks_like_a_boot_still_pauses_the_vehicle(tmp_path):
-    """A ground station's MANUAL and disarm seen in one heartbeat look like a boot: the
-    vehicle is its operator's at the next telemetry sample in order (its clock went on), with
-    nothing sent to it meanwhile; a vehicle that sends no telemetry at all is its operator's
-    after BOOT_LIKE_WAIT s; a mission stopped meanwhile sends it no on_complete HOLD."""
-    rig = Rovers(tmp_path, vehicles=(1, 2))
+    """A ground station's MANUAL and disarm seen in one heartbeat after a silence (a link that
+    faded a moment) look like a boot: the vehicle is its operator's at the next telemetry
+    sample in order (its clock went on), with nothing sent to it meanwhile; a vehicle that
+    sends no telemetry at all is its operator's after BOOT_LIKE_WAIT s; a mission stopped
+    meanwhile sends it no on_complete HOLD. In the steady heartbeat the same change pauses it
+    at once."""
+    rig = Rovers(tmp_path, vehicles=(1, 2, 3))
     try:
         for _ in range(4):
-            rig.step(1)
-            rig.step(2)
-        n1, n2 = len(rig.sent_to(1)), len(rig.sent_to(2))
-        rig.now += 0.05
+            for v in (1, 2, 3):
+                rig.step(v)
+        n1 = len(rig.sent_to(1))
+        rig.now += 0.5
+        rig.heartbeat(3)
+        rig.now += 0.5
+        rig.heartbeat(3, MANUAL, armed=False)         # in its steady heartbeat: no boot's
+        v3 = rig.core.vehicles[3]
+        assert v3.control == "paused-by-operator" and v3.boot_like is None
+        rig.now += 1.0                                # 2 s without a heartbeat of 1 and 2
         rig.heartbeat(1, MANUAL, armed=False)
         v1 = rig.core.vehicles[1]
         assert v1.boot_like is not None and v1.link == "configuring"
@@ -356,6 +364,7 @@ def test_an_operators_disarm_out_of_guided_that_looks_like_a_boot_still_pauses_t
         assert v1.control == "paused-by-operator" and v1.boot_like is None
         assert v1.control_reason == "left GUIDED/armed (mode 0, armed False) without a command of the service"
         # vehicle 2: the same change, then silence: its operator's after the wait, by the tick
+        n2 = len(rig.sent_to(2))
         rig.heartbeat(2, HOLD, armed=False)
         v2 = rig.core.vehicles[2]
         assert v2.boot_like is not None
@@ -374,7 +383,7 @@ def test_an_operators_disarm_out_of_guided_that_looks_like_a_boot_still_pauses_t
             rig.position(1)
             rig.core.tick(rig.now)
         assert rig.sent_to(1)[n1:] == [] and rig.sent_to(2)[n2:] == []
-        assert rig.core.counters["vehicle.paused_by_operator"] == 2
+        assert rig.core.counters["vehicle.paused_by_operator"] == 3
         assert rig.core.counters["vehicle.boot_like_change"] == 2
     finally:
         rig.journal.close()
