@@ -24,7 +24,8 @@ Control (:class:`Control`): the ground station always wins. A mode change, disar
 failsafe of a ready vehicle that the service did not command puts that vehicle in
 ``paused-by-operator`` at once (one that looks like a boot, disarmed out of GUIDED after a
 silence, once its clock shows it was no reboot, :attr:`VehicleState.boot_like`; nothing is
-sent meanwhile): journaled, counted, shown on ``service/mission`` and ``service/health``; from then on the service sends it nothing (no mode, no arm, no
+sent meanwhile): journaled, counted, shown on ``service/mission`` and ``service/health``;
+from then on the service sends it nothing (no mode, no arm, no
 target) until ``{"command": "resume", "vehicle": N}``. The one configured exception,
 ``auto_resume_after_own_failsafe``, applies only to a failsafe's mode (FAILSAFE_MODES, still
 armed) seen when the service's link to the vehicle comes back (its heartbeat was lost, or

@@ -327,19 +327,23 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
         rig.close()
 
 
-def test_a_stall_past_the_zenoh_lease_mid_leg_the_arrival_bearing_completes_its_step_on_its_pose(tmp_path):
-    """The SITL's link stalls (both directions) while the rover drives a leg, for longer than
-    Zenoh's lease: the transport closes and what it had queued is dropped. The rover arrives
-    and takes its bearing during the stall. When the link is back, the bearing comes back from
-    the sensor's publisher cache and the arrival's telemetry from the MAVLink publisher's, so
-    the bearing completes its step on a pose of its own, at the arrival. Without the
-    telemetry the bearing went onto the pose before the stall (2 s of driving away), did not
-    complete the step, the service re-planned after ``bearing_timeout`` and one odometry
-    factor spanned two steps."""
-    steps, r = 6, PAPER.step
+STALL_STEPS = 6
+
+
+def _stall_past_the_lease_mid_leg(tmp_path, **cfg) -> tuple[dict, dict, int, list[str], list, list[dict]]:
+    """The SITL's link stalls (both directions) for 5 s while the rover drives a 1.5 s leg,
+    with a 1.5 s Zenoh lease: the transport closes and what it had queued is dropped; the
+    rover arrives and takes its bearing in the stall. The mission then runs to its end
+    (STALL_STEPS). Returns the service's state and health at the end, the frames of
+    ``mavlink/out`` it missed, the reasons of its refusals on diagnostics, the journal's
+    odometry and bearing events (kind, payload) and the truth records of each bearing."""
+    steps, r = STALL_STEPS, PAPER.step
     leg_s = 1.5
     rig = LinkRig(tmp_path, steps, sitl_params=(("WP_SPEED", r / leg_s),), lockstep=False, lease_ms=1500,
-                  heartbeat_timeout=3.0, arrival_timeout=30.0)
+                  heartbeat_timeout=3.0, arrival_timeout=30.0, **cfg)
+    diags: list[dict] = []
+    dsub = rig.a.declare_subscriber(keys.diagnostics("robustloc"), lambda s: diags.append(
+        json.loads(s.payload.to_bytes())))
     try:
         with Service(rig.config, session=rig.a) as svc:
             rig.sitl.start()
@@ -356,18 +360,32 @@ def test_a_stall_past_the_zenoh_lease_mid_leg_the_arrival_bearing_completes_its_
             rig.proxy.resume()
             assert svc.wait(timeout=60), "mission did not finish after the link came back"
             state = svc.core.state()
+            health = svc.core.health(worker_alive=True)
             missed = svc.links[1].stats.get("missed", 0)
     finally:
+        dsub.undeclare()
         rig.close()
+    with Journal(tmp_path / "journal.db") as j:
+        events = [(e.kind, e.payload) for e in j.events(("odometry", "bearing"))]
+    refusals = [x["reason"] for d in diags for x in d["last_rejections"]]
+    return state, health, missed, refusals, events, [x for x in rig.truth if "bearing" in x]
+
+
+def test_a_stall_past_the_zenoh_lease_mid_leg_the_arrival_bearing_completes_its_step_on_its_pose(tmp_path):
+    """The stall above: when the link is back, the bearing comes back from the sensor's
+    publisher cache and the arrival's telemetry from the MAVLink publisher's, so the bearing
+    completes its step on a pose of its own, at the arrival. Without the telemetry the
+    bearing went onto the pose before the stall (2 s of driving away), did not complete the
+    step, the service re-planned after ``bearing_timeout`` and one odometry factor spanned
+    two steps."""
+    state, _health, missed, _refusals, events, arrivals = _stall_past_the_lease_mid_leg(tmp_path)
+    steps, r = STALL_STEPS, PAPER.step
     assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: steps}
     assert missed == 0
     counters = state["counters"]
     assert counters.get("rejected.mission", 0) == 0, "the service waited for a bearing it had, then re-planned"
-    with Journal(tmp_path / "journal.db") as j:
-        events = [(e.kind, e.payload) for e in j.events(("odometry", "bearing"))]
     bearings = [p for k, p in events if k == "bearing"]
-    arrivals = [x for x in rig.truth if "bearing" in x]   # the arming look and each arrival
-    assert len(bearings) == len(arrivals) == steps + 1
+    assert len(bearings) == len(arrivals) == steps + 1   # the arming look and each arrival
     assert [b["completes_step"] for b in bearings] == [False] + [True] * steps
     odometry = [p for k, p in events if k == "odometry"]
     # one pose per arrival, at its bearing's time, each one step from the last
@@ -392,52 +410,25 @@ class PlainOutPublisher:
 
 
 def test_a_stall_past_the_lease_through_a_bridge_without_a_cache_refuses_the_bearing_of_the_gap(tmp_path, monkeypatch):
-    """As above, but the rover's ``mavlink/out`` is a plain publisher (a foreign bridge's): the
+    """The stall above, the rover's ``mavlink/out`` a plain publisher (a foreign bridge's): the
     telemetry of the stall is lost for good, the bearing taken at the arrival in it comes
     back from the sensor's cache. Its time falls in a gap of the telemetry: it is refused
     (counted, a reason on diagnostics, a health line), not put on the pose before the stall
     (where it went, 1.5 s of driving away, as a bearing of that pose); every bearing journaled
     has a pose of its own at its time, and the mission goes on to its end."""
     monkeypatch.setattr(mavlink_link, "OutPublisher", PlainOutPublisher)
-    steps, r = 6, PAPER.step
-    leg_s = 1.5
-    rig = LinkRig(tmp_path, steps, sitl_params=(("WP_SPEED", r / leg_s),), lockstep=False, lease_ms=1500,
-                  heartbeat_timeout=3.0, arrival_timeout=30.0, bearing_timeout=2.0)
-    diags: list[dict] = []
-    dsub = rig.a.declare_subscriber(keys.diagnostics("robustloc"), lambda s: diags.append(
-        json.loads(s.payload.to_bytes())))
-    try:
-        with Service(rig.config, session=rig.a) as svc:
-            rig.sitl.start()
-            assert wait_until(lambda: svc.core.vehicles[1].steps >= 2, 30)
-            legs = rig.sitl.state().legs_completed
-            assert wait_until(lambda: rig.sitl.state().moving and rig.sitl.state().legs_completed == legs, 10)
-            rig.proxy.stall()
-            t0 = time.monotonic()
-            assert wait_until(lambda: rig.sitl.state().legs_completed > legs, 2 * leg_s + 1), "no arrival in the stall"
-            assert wait_until(lambda: not list(rig.b.info.peers_zid()), 10), "the transport did not close"
-            assert wait_until(lambda: svc.core.vehicles[1].link == "lost", 5)
-            time.sleep(max(0.0, t0 + 5.0 - time.monotonic()))   # the stall lasts 5 s: a scenario, not a wait
-            rig.proxy.resume()
-            assert svc.wait(timeout=60), "mission did not finish after the link came back"
-            state = svc.core.state()
-            health = svc.core.health(worker_alive=True)
-    finally:
-        dsub.undeclare()
-        rig.close()
+    state, health, _missed, refusals, events, arrivals = _stall_past_the_lease_mid_leg(tmp_path, bearing_timeout=2.0)
+    steps = STALL_STEPS
     assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: steps}
     counters = state["counters"]
-    assert counters.get("bearing.in_telemetry_gap", 0) == 1, {k: n for k, n in counters.items() if k.startswith("bearing")}
+    assert counters.get("bearing.in_telemetry_gap", 0) == 1, \
+        {k: n for k, n in counters.items() if k.startswith("bearing")}
     assert "vehicle 1: 1 bearing(s) refused, stamped in a gap of its telemetry (its frames lost on the way)" \
         in health["reasons"]
-    refusals = [x["reason"] for d in diags for x in d["last_rejections"] if "gap of its telemetry" in x["reason"]]
-    assert refusals
-    with Journal(tmp_path / "journal.db") as j:
-        events = [(e.kind, e.payload) for e in j.events(("odometry", "bearing"))]
+    gap = [r for r in refusals if "gap of its telemetry" in r]
     bearings = [p for k, p in events if k == "bearing"]
-    arrivals = [x for x in rig.truth if "bearing" in x]   # the arming look and each arrival
     refused = [x for x in arrivals if x["time"] not in {b["time"] for b in bearings}]
-    assert len(refused) == 1 and f"timestamp {refused[0]['time']:.3f} s" in refusals[0], (refused, refusals)
+    assert len(refused) == 1 and gap and f"timestamp {refused[0]['time']:.3f} s" in gap[0], (refused, gap)
     assert len(bearings) == steps + 1 and [b["completes_step"] for b in bearings] == [False] + [True] * steps
     odometry = [p for k, p in events if k == "odometry"]
     # a pose of its own for each bearing, at its time (the one of the gap sat on the pose before it)

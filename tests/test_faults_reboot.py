@@ -412,7 +412,8 @@ def test_a_manual_and_disarm_while_the_link_was_lost_pause_the_sitl_rover_once_i
             station_command(station, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
             sent = (len(rig.targets), svc.core.counters["command.set_mode"], svc.core.counters["command.arm"])
             rig.proxy.reopen()
-            assert wait_until(lambda: vs.control == "paused-by-operator", 30), (vs.to_dict(0.0), dict(svc.core.counters))
+            assert wait_until(lambda: vs.control == "paused-by-operator", 30), \
+                (vs.to_dict(0.0), dict(svc.core.counters))
             assert vs.control_reason == ("left GUIDED/armed (mode 0, armed False) without a command of the service "
                                          "while its link was lost"), vs.control_reason
             assert svc.core.counters["vehicle.boot_like_change"] == 1   # judged by its clock
