@@ -143,8 +143,17 @@ class ServiceApi:
             self.counters["config.refused"] += 1
             self.reject("config", str(exc))
             raise
-        self.journal.append("config", {"config": new.runtime_dict(), "reason": "request", "changes": changes})
-        self.config = new
+        event = ("config", None, {"config": new.runtime_dict(), "reason": "request", "changes": changes})
+        if "max_steps" not in budgets:
+            self.journal.append_many([event])
+            self.config = new
+        else:
+            self.config = new
+            done = self._done_over_budget()   # lowered to the steps done, or below: no further step
+            if done is None:
+                self.journal.append_many([event])
+            else:   # the change and the completion it causes in one transaction
+                self._set_mission(Mission.COMPLETED, done, also=[event])
         self.counters["config.changes"] += 1
         return new.runtime_dict()
 

@@ -930,6 +930,8 @@ class VehicleControl:
     def _check_budgets(self, vs: VehicleState) -> None:
         if self.config.max_steps and vs.steps >= self.config.max_steps:
             vs.phase = Phase.DONE
+        if self.mission == Mission.COMPLETED:
+            return   # a step whose bearing came after the end (a lowered budget): counted, nothing more
         snap = self.snapshot
         if (self.config.covariance_budget > 0 and snap is not None and snap.observable
                 and math.sqrt(max(np.linalg.eigvalsh(snap.source_cov)[-1], 0.0)) <= self.config.covariance_budget):
@@ -938,6 +940,28 @@ class VehicleControl:
             self._set_mission(Mission.COMPLETED, f"covariance budget met: sigma_max <= {self.config.covariance_budget} m")
             return
         self._check_completion()
+
+    def _done_over_budget(self) -> str | None:
+        """After ``max_steps`` was lowered: each vehicle that has done that many steps or
+        more is done at once, with no further step (the one it may be driving to is left
+        unfinished). Returns the mission's completion reason when that leaves no vehicle to
+        drive, else None."""
+        n = self.config.max_steps
+        if not n or self.mission not in (Mission.RUNNING, Mission.PAUSED, Mission.STOPPED):
+            return None
+        # a step whose bearing is staged is done: the coming update counts it
+        steps = {vs.vehicle: vs.steps + (vs.phase == Phase.COMPLETING) for vs in self.vehicles.values()}
+        over = [vs for vs in self.vehicles.values() if steps[vs.vehicle] >= n and vs.phase != Phase.OUT]
+        for vs in over:
+            vs.phase = Phase.DONE
+        phases = [o.phase for o in self.vehicles.values()]
+        if not over or not all(p in (Phase.DONE, Phase.OUT) for p in phases):
+            return None
+        done = ", ".join(f"vehicle {vs.vehicle}: {steps[vs.vehicle]}" for vs in over)
+        out = [o.vehicle for o in self.vehicles.values() if o.phase == Phase.OUT]
+        below = any(steps[vs.vehicle] > n for vs in over)
+        return (f"step budget lowered to {n} steps per vehicle, {'below' if below else 'at'} the steps done ({done})"
+                + (f" (vehicles {out} rebooted and left)" if out else ""))
 
     def _check_completion(self) -> None:
         phases = [o.phase for o in self.vehicles.values()]

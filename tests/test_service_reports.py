@@ -2,8 +2,9 @@
 of its update (live and after a restart), the diagnostics name the service and their time,
 and its health read as text names why it is degraded. In process, on a clock the test
 moves: a completed mission's vehicles are ``connected`` (not ``configuring``), its budgets
-are no longer changed, and a mission command whose state the mission is already in is
-answered with a note, nothing journaled."""
+are no longer changed, a budget lowered to the steps done completes it at once, and a
+mission command whose state the mission is already in is answered with a note, nothing
+journaled."""
 
 from __future__ import annotations
 
@@ -212,3 +213,93 @@ def test_a_mission_command_whose_state_the_mission_is_in_changes_nothing_and_say
     finally:
         rig.journal.close()
     assert _mission_events(path) == ["running", "paused", "running", "stopped"]
+
+
+def test_a_budget_lowered_to_the_steps_done_ends_each_vehicle_at_once_and_a_restart_keeps_it(tmp_path):
+    """In a fleet, ``max_steps`` lowered to a vehicle's steps done makes it take no further
+    step while the other goes on to the new budget, then the mission completes; lowered
+    below the steps done of a paused mission it completes at once ("below"), and at them
+    on a stopped one too ("at"), without a second mission event from a later bearing; a
+    restart on the journal finds the same."""
+    from test_faults_reboot import Rovers
+
+    (tmp_path / "fleet").mkdir()
+    rig = Rovers(tmp_path / "fleet", vehicles=(1, 2))
+    try:
+        for _ in range(4):
+            rig.step(1)
+        rig.step(2)
+        core, v1, v2 = rig.core, rig.core.vehicles[1], rig.core.vehicles[2]
+        assert (v1.steps, v2.steps) == (3, 0) and v1.phase == v2.phase == "moving"
+        assert core.request("config", b'{"max_steps": 3}')["ok"]
+        assert (v1.phase, v2.phase, core.mission) == ("done", "moving", "running")
+        targets = rig.sent_to(1).count("SET_POSITION_TARGET_LOCAL_NED")
+        for _ in range(3):
+            rig.step(2)
+            rig.step(1)   # arrives at its last target: its bearing is taken, no step, no target
+        assert rig.sent_to(1).count("SET_POSITION_TARGET_LOCAL_NED") == targets and v1.steps == 3
+        assert core.mission == "completed" and core.mission_reason == "step budget met: 3 steps per vehicle"
+    finally:
+        rig.journal.close()
+    for command, state, budget, word in (("pause", "paused", 1, "below"), ("stop", "stopped", 2, "at")):
+        path = tmp_path / state
+        path.mkdir()
+        rig = Rovers(path, vehicles=(1,))
+        try:
+            for _ in range(3):
+                rig.step(1)
+            core, vs = rig.core, rig.core.vehicles[1]
+            assert core.request("mission", b'{"command": "%s"}' % command.encode())["ok"]
+            assert core.mission == state and vs.steps == 2
+            assert core.request("config", b'{"max_steps": %d}' % budget)["ok"]
+            why = f"step budget lowered to {budget} steps per vehicle, {word} the steps done (vehicle 1: 2)"
+            assert (core.mission, core.mission_reason, vs.phase) == ("completed", why, "done")
+            rig.step(1)   # a bearing after the end: accepted, nothing more
+            assert core.mission_reason == why
+            refused = core.request("mission", b'{"command": "resume"}')
+            assert refused["ok"] is False and why in refused["error"], refused
+        finally:
+            rig.journal.close()
+        assert _mission_events(path / "j.db")[-2:] == [state, "completed"]
+        again = Rovers(path, vehicles=(1,), heard=False)
+        try:
+            status = again.core.mission_status()
+            assert (status["state"], status["reason"], status["max_steps"]) == ("completed", why, budget)
+            assert again.core.vehicles[1].phase == "done"
+        finally:
+            again.journal.close()
+
+
+def test_a_budget_lowered_while_a_steps_bearing_waits_for_its_update_counts_that_step_once(tmp_path):
+    """The vehicle arrived and its bearing is staged (completing) when ``max_steps`` is
+    lowered: that step is done, named in the reason, counted by the update, and the mission
+    completes once (one ``completed`` event)."""
+    import math
+
+    from test_faults_reboot import Rovers
+
+    from robustloc.bridges.messages import Bearing
+
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        for _ in range(4):
+            rig.step(1)
+        core, vs = rig.core, rig.core.vehicles[1]
+        rig.t_ms[1] += 100
+        rig.now += 0.05
+        rig.position(1)   # at its target
+        core.tick(rig.now)
+        x, y = rig.pos[1]
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=rig.t_ms[1] / 1000, azimuth=math.atan2(1 - y, -x),
+                                               frame="world", sigma=0.1).to_bytes(), rig.now)
+        assert (vs.phase, vs.steps) == ("completing", 3)
+        assert core.request("config", b'{"max_steps": 2}')["ok"]
+        why = "step budget lowered to 2 steps per vehicle, below the steps done (vehicle 1: 4)"
+        assert (core.mission, core.mission_reason) == ("completed", why)
+        bearings = core.counters["bearing.accepted"]
+        core.tick(rig.now)
+        assert (vs.phase, vs.steps, core.mission_reason) == ("done", 4, why)
+        assert core.counters["bearing.accepted"] == bearings + 1   # accepted, not lost
+    finally:
+        rig.journal.close()
+    assert _mission_events(tmp_path / "j.db") == ["running", "completed"]
