@@ -186,11 +186,13 @@ class ServiceApi:
         refused while the mission is not running, which ``resume`` or ``start`` does. A resume
         without a vehicle leaves operators' vehicles alone. A command whose state the mission
         is already in (a pause of a paused one, a stop of a stopped or completed one, a start
-        or resume of a running one that has no vehicle held for want of bearings) changes and
-        journals nothing: the status, with ``note`` ``"already <state>"``."""
+        or resume of a running one that has no vehicle held for want of bearings, a resume of
+        a vehicle the running mission already drives) changes, journals and sends nothing
+        (a moving vehicle's target is not sent again): the status, with ``note``
+        ``"already <state>"``."""
         now = self.clock()
         was = self.mission
-        unheld = 0   # vehicles held for want of bearings a start or resume gave moves again (journaled)
+        changed = False   # a vehicle handed back or given moves again (journaled): no note
         vs_one = None
         if vehicle is not None:
             vs_one = self.vehicles.get(vehicle)
@@ -202,7 +204,7 @@ class ServiceApi:
         if command in (None, "", "status"):
             pass
         elif vs_one is not None:
-            self._resume_vehicle_request(vs_one, now)
+            changed = self._resume_vehicle_request(vs_one, now)
         elif command == "start" or command == "resume":
             if self.mission == Mission.COMPLETED:
                 self.reject("mission", f"{command}: mission already {self.mission}")
@@ -218,8 +220,10 @@ class ServiceApi:
             if self.mission != Mission.RUNNING:
                 self._set_mission(Mission.RUNNING, command)
             for vs in self.vehicles.values():
-                unheld += self._unhold_on_request(vs, command)
-                if vs.link == Link.READY:
+                unheld = self._unhold_on_request(vs, command)
+                changed |= unheld
+                # a running mission already drives the others: their targets are out, nothing to send
+                if vs.link == Link.READY and (unheld or was != Mission.RUNNING):
                     self._resume_vehicle(vs, now)
         elif command == "pause":
             if self.mission not in (Mission.RUNNING, Mission.PAUSED):
@@ -235,14 +239,16 @@ class ServiceApi:
             self.reject("mission", f"unknown mission command {command!r}")
             raise ConfigError(f"unknown mission command {command!r}: use start, pause, resume, stop or status")
         status = self.mission_status()
-        if command in ALREADY.get(was, ()) and vs_one is None and not unheld:
+        if command in ALREADY.get(was, ()) and not changed:
             status["note"] = f"already {was}"
         return status
 
-    def _resume_vehicle_request(self, vs: Any, now: float) -> None:
+    def _resume_vehicle_request(self, vs: Any, now: float) -> bool:
         """``{"command": "resume", "vehicle": N}``: vehicle N alone goes on with the running
         mission (the others and the mission's state are untouched); ConfigError if the
-        mission is not running or the vehicle rebooted."""
+        mission is not running or the vehicle rebooted. True if it was its operator's or
+        held for want of bearings; one the service already drives is left as it is (its
+        target is out: nothing is sent)."""
         v = vs.vehicle
         why = None
         if vs.phase == Phase.OUT:
@@ -255,11 +261,13 @@ class ServiceApi:
         if why is not None:
             self.reject("mission", why)
             raise ConfigError(why)
-        if vs.control == Control.OPERATOR:
+        released = vs.control == Control.OPERATOR
+        if released:   # configured again: once ready, it goes on from there (_configure)
             self.release_operator(vs, now, f"resume request for vehicle {v}")
-        self._unhold_on_request(vs, "resume")
-        if vs.link == Link.READY:
+        unheld = self._unhold_on_request(vs, "resume")
+        if unheld and not released and vs.link == Link.READY:
             self._resume_vehicle(vs, now)
+        return released or unheld
 
     def _unhold_on_request(self, vs: Any, command: str) -> bool:
         """A start or resume gives ``vs``, if held for want of bearings, another

@@ -1,6 +1,7 @@
 """The Zenoh API as any client sees it, over real sessions: each reply under its
 queryable's own key, estimate and plan by get and to a late subscriber, ``serve``
-under ``$ZENOH_CONFIG`` saying what it waits for, ``sim`` saying where it listens."""
+under ``$ZENOH_CONFIG`` saying what it waits for, ``sim`` saying where it listens; a
+repeated ``start``/``resume`` sends the rover nothing, a lowered step budget ends at once."""
 
 from __future__ import annotations
 
@@ -256,3 +257,65 @@ def test_a_get_with_a_payload_on_what_the_service_publishes_is_refused_and_a_pla
         m.stop_sims()
     finally:
         m.close()
+
+
+
+def test_a_repeated_start_or_resume_sends_nothing_and_a_budget_lowered_below_the_steps_done_completes_at_once(
+        tmp_path):
+    """Over Zenoh, the SITL rover on a slow leg: a ``start``, a ``resume`` and a ``resume`` of
+    the vehicle while the mission runs say ``already running`` and put no target on the
+    vehicle's ``mavlink/in`` (its target is out: not sent again); then ``max_steps`` lowered
+    below the steps done completes the mission at once, in the change's own transaction,
+    with no further step."""
+    from conftest import query_json
+
+    from robustloc.bridges.mavlink_link import new_mavlink
+    from robustloc.service.journal import Journal
+    from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+    m = Mission(tmp_path, steps=400, arrival_timeout=600.0)   # no re-send on a timeout meanwhile
+    sim = m.sims[0] = SitlVehicle(m.sims[0].scenario, SitlConfig(vehicle=1, seed=3, lockstep=False),
+                                  session=m.pair.b)
+    parser, targets = new_mavlink(0, 0), []
+    sniff = m.pair.b.declare_subscriber(keys.mavlink_in("robustloc", 1), lambda s: targets.extend(
+        f for f in parser.parse_buffer(s.payload.to_bytes()) or [] if f.get_type() == "SET_POSITION_TARGET_LOCAL_NED"))
+    ask = keys.service_queryable("robustloc", "mission")
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            m.start_sims()
+            core, vs = svc.core, svc.core.vehicles[1]
+            assert wait_until(lambda: vs.steps >= 2, 60), core.mission_status()
+            with sim._lock:   # its next leg takes 20 s (0.01 m at 0.5 mm/s): the commands come mid-leg
+                sim.rover.params.set("CRUISE_SPEED", 0.0005)
+            on_slow_leg = vs.steps + 1
+            assert wait_until(lambda: vs.steps >= on_slow_leg and vs.phase == "moving", 30), core.mission_status()
+            sent = dict(core.counters)
+            out = sent["command.target"] + sent.get("command.target_resent", 0)
+            assert wait_until(lambda: len(targets) == out, 10), (len(targets), out)   # its target is on the wire
+            n = len(targets)
+            replies = [query_json(m.pair.b, ask, r) for r in
+                       ({"command": "start"}, {"command": "resume"}, {"command": "resume", "vehicle": 1})]
+            steps = vs.steps
+            lowered = query_json(m.pair.b, keys.service_queryable("robustloc", "config"), {"max_steps": steps - 1})
+            status = query_json(m.pair.b, ask)["mission"]
+            assert wait_until(lambda: sim.state().mode == 4, 10), sim.state()   # its on_complete HOLD
+            counted = {k: core.counters[k] - sent.get(k, 0) for k in ("command.target", "command.target_resent")}
+            after, final_steps = targets[n:], vs.steps
+    finally:
+        sniff.undeclare()
+        m.stop_sims()
+        m.close()
+    for r in replies:
+        assert r["ok"] and r["mission"]["state"] == "running" and r["mission"]["note"] == "already running", r
+    assert counted == {"command.target": 0, "command.target_resent": 0} and after == [], (counted, after)
+    assert lowered["ok"] and lowered["config"]["max_steps"] == steps - 1, lowered
+    assert status["state"] == "completed" and status["steps"] == {"1": steps} and final_steps == steps, status
+    assert status["reason"] == (f"step budget lowered to {steps - 1} steps per vehicle, below the steps done "
+                                f"(vehicle 1: {steps})"), status
+    with Journal(tmp_path / "journal.db") as j:
+        events = {e.seq: e for e in j.events()}
+    change = next(e for e in events.values() if e.kind == "config" and e.payload.get("changes"))
+    assert change.payload["changes"] == {"max_steps": steps - 1}
+    ended = events[change.seq + 1]   # the same transaction
+    assert ended.kind == "mission" and ended.payload["state"] == "completed" and ended.payload["reason"] == status["reason"]
+    assert ended.wall == change.wall
