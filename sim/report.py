@@ -356,16 +356,19 @@ CLAIM_TESTS = {
 THIRTY_PERCENT = 0.70
 
 
-def _thirty_percent_rule(p: dict, divergent: int, alpha: float) -> dict:
+def _thirty_percent_rule(p: dict, divergent: int, alpha: float, testable: bool = True) -> dict:
     """One uncertainty-aware rule's part of the "30 % lower" claim, from its paired statistics
     against identification-d at the last checkpoint (``p``) and its divergent runs: ``result``
     "passes" (verdict lower, i.e. Holm-adjusted Wilcoxon p < ``alpha`` with the CI below 1,
     the CI's upper end at or below 0.70 and no divergent run), "refuted" (a divergent run, or
-    the CI wholly above 0.70) or "undecided", with ``why`` unless it passes."""
+    the CI wholly above 0.70) or "undecided", with ``why`` unless it passes; "not testable"
+    (its numbers only, no part) when the claim is not (``testable`` False: too few runs)."""
     lo, hi = p["median_ratio_ci"]
     known = lo is not None and hi is not None
     x = {"median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
          "wilcoxon_p_holm": p["wilcoxon_p_holm"], "divergent_runs": divergent}
+    if not testable:
+        return x | {"result": "not testable"}
     if divergent:
         return x | {"result": "refuted", "why": f"{divergent} divergent run(s)"}
     if known and lo > THIRTY_PERCENT:
@@ -463,11 +466,13 @@ def claims(summary: dict) -> dict:
         out["best_30_percent_lower"] = _untestable(error_why, best=None, test=CLAIM_TESTS["30"])
     aware = [(s, p) for s, p in aware if p is not None and p["median_ratio"] is not None]
     if aware:
-        rules = {s: _thirty_percent_rule(p, per[s]["divergent_runs"], summary["alpha"]) for s, p in aware}
+        rules = {s: _thirty_percent_rule(p, per[s]["divergent_runs"], summary["alpha"], error_why is None)
+                 for s, p in aware}
         passing = sorted((s for s in rules if rules[s]["result"] == "passes"), key=lambda s: rules[s]["median_ratio"])
         open_ = [s for s in rules if rules[s]["result"] == "undecided"]
         # the rule whose numbers the claim's line shows: the passing one with the smallest ratio, else
-        # the undecided (else refuted) one with the fewest divergent runs, then the smallest ratio
+        # the undecided (else refuted, or not testable) one with the fewest divergent runs, then the
+        # smallest ratio
         shown = passing or open_ or list(rules)
         best = min(shown, key=lambda s: (rules[s]["divergent_runs"], rules[s]["median_ratio"]))
         x = rules[best]
@@ -715,22 +720,26 @@ def markdown(summary: dict, command: str) -> str:
 
 def thirty_percent_line(x: dict, last: str) -> str:
     """summary.md's line of the "30 % lower" claim ``x`` (:func:`claims`): every
-    uncertainty-aware rule's numbers and part (with why, unless it passes), then the verdict,
-    naming the rules that pass."""
+    uncertainty-aware rule's numbers and part (with why, unless it passes; no part when the
+    claim is not testable), then the verdict, naming the rules that pass."""
     head = (f"- An uncertainty-aware rule localises at least 30 % better than identification-d at step {last} with "
             "no divergent run (holds when any one passes)")
     if not x.get("rules"):
         return f"{head}: {_claim_word(x)}."
     parts = []
     for s, r in x["rules"].items():
+        numbers = (f"{s} {_ci(r['median_ratio'], r['median_ratio_ci'], 3)}, p (Holm) {_p(r['wilcoxon_p_holm'])}, "
+                   f"{r['divergent_runs']} divergent")
+        if r["result"] == "not testable":   # too few runs: the claim's reason below, no rule's part
+            parts.append(numbers)
+            continue
         part = {"passes": "**passes**", "refuted": "refuted"}.get(r["result"], "undecided")
-        parts.append(f"{s} {_ci(r['median_ratio'], r['median_ratio_ci'], 3)}, p (Holm) {_p(r['wilcoxon_p_holm'])}, "
-                     f"{r['divergent_runs']} divergent: {part}" + (f" ({r['why']})" if r.get("why") else ""))
+        parts.append(f"{numbers}: {part}" + (f" ({r['why']})" if r.get("why") else ""))
     verdict = f"**{x['result']}**"
     if x["result"] == "holds":
         verdict += f" ({', '.join(x['passing'])} {'passes' if len(x['passing']) == 1 else 'pass'})"
     elif x["result"] == "not testable":
-        verdict += f" ({x['why']})"        # the rules' reasons above are each rule's own
+        verdict += f" ({x['why']})"
     return (f"{head}; paired median ratio to identification-d [CI]: " + "; ".join(parts) + f": {verdict}"
             + (f". Test: {x['test']}." if x.get("test") else "."))
 

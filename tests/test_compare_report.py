@@ -207,6 +207,37 @@ def test_a_three_step_run_judges_no_claim(tmp_path):
     assert c["result"] == "not testable" and c["holds"] is None
 
 
+def test_thirty_percent_claim_with_too_few_runs_names_no_rules_part_only_why_it_is_not_testable(tmp_path):
+    """Five runs, two rules (7 needed for Holm over 2): a divergent run and a CI wholly above 0.70 would
+    each refute a rule, but no verdict of any kind is given, the claim's nor a rule's; the
+    rules' numbers stay. The same on a real three-run comparison."""
+    rules = {"uncertainty-d": _lognormal(0.9, 0.02), "posterior-d": _lognormal(0.5, 0.1)}
+    x = _thirty_percent_of(rules, runs=5, divergent={"posterior-d": 1})["best_30_percent_lower"]
+    assert x["result"] == "not testable" and x["holds"] is None and x["passing"] == []
+    assert "5 runs, fewer than 7" in x["why"]
+    assert {r["result"] for r in x["rules"].values()} == {"not testable"} and "why" not in x["rules"]["posterior-d"]
+    assert x["rules"]["uncertainty-d"]["median_ratio_ci"][0] > 0.70 and x["rules"]["posterior-d"]["divergent_runs"] == 1
+    assert x["best"] == "uncertainty-d"   # the fewest divergent runs
+    line = thirty_percent_line(x, "1")
+    claim = line.partition(" Test: ")[0]
+    rules_part = claim.partition("[CI]: ")[2]   # after the claim's own wording
+    for name, r in x["rules"].items():
+        assert f"{name} {r['median_ratio']:.3f} [{r['median_ratio_ci'][0]:.3f}," in claim, claim
+    assert "1 divergent" in claim
+    for word in ("refuted", "passes", "undecided", "holds", "not significant"):
+        assert word not in rules_part, (word, claim)
+    assert claim.endswith(f"**not testable** ({x['why']}).")
+    compare("paper-2016", runs=3, steps=4, strategies="identification-d,uncertainty-d,posterior-d", out=tmp_path,
+            figures=False)
+    md = next(ln for ln in (tmp_path / "summary.md").read_text().splitlines() if "at least 30 % better" in ln)
+    claim = md.partition(" Test: ")[0]
+    rules_part = claim.partition("[CI]: ")[2]
+    assert claim.endswith("**not testable** (3 runs, fewer than 7: the fewest at which the exact two-sided "
+                          "signed-rank test, Holm-adjusted over 2 strategies can reach p < 0.05, its smallest p "
+                          "being 2 x 2^(1-n)).") and "uncertainty-d " in claim, claim
+    assert rules_part and not any(w in rules_part for w in ("refuted", "passes", "undecided")), claim
+
+
 def test_oracle_claim_is_not_testable_with_three_runs(tmp_path):
     res = compare("paper-2016", runs=3, steps=4, strategies="identification-d,oracle-d", out=tmp_path, figures=False)
     md = (tmp_path / "summary.md").read_text()
