@@ -303,3 +303,31 @@ def test_a_budget_lowered_while_a_steps_bearing_waits_for_its_update_counts_that
     finally:
         rig.journal.close()
     assert _mission_events(tmp_path / "j.db") == ["running", "completed"]
+
+
+def test_a_resume_of_an_operators_vehicle_in_guided_sends_its_target_once_and_again_nothing(tmp_path):
+    """Taken by a ground station that left it in GUIDED (a destination the service did not
+    send): ``resume`` of the vehicle makes it ready again, and its target goes out once (it
+    went twice: from its configuration, then again from the request); a second resume of it
+    sends nothing and says ``already running``."""
+    from test_faults_reboot import Rovers
+
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        for _ in range(4):
+            rig.step(1)
+        core, vs = rig.core, rig.core.vehicles[1]
+        rig.report(1)   # its own target first, then another's
+        rig.t_ms[1] += 100
+        rig.msg(1, rig.mav[1].position_target_local_ned_encode(rig.t_ms[1], 1, 3580, 5.0, 5.0, 0, 0, 0, 0, 0, 0, 0,
+                                                               0, 0))
+        assert (vs.control, vs.phase, vs.link) == ("paused-by-operator", "moving", "configuring")
+        n = len(rig.sent_to(1))
+        first = core.request("mission", b'{"command": "resume", "vehicle": 1}')
+        assert first["ok"] and "note" not in first["mission"] and vs.link == "ready"
+        assert rig.sent_to(1)[n:] == ["SET_POSITION_TARGET_LOCAL_NED"]
+        again = core.request("mission", b'{"command": "resume", "vehicle": 1}')
+        assert again["ok"] and again["mission"]["note"] == "already running"
+        assert rig.sent_to(1)[n:] == ["SET_POSITION_TARGET_LOCAL_NED"]
+    finally:
+        rig.journal.close()
