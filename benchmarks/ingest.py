@@ -195,7 +195,7 @@ def main() -> None:
             rejected = sum(v for k, v in svc.core.counters.items() if k.startswith("rejected."))
             dropped = svc.dropped
             updates = svc.core.counters.get("updates", 0)
-            reasons = sorted({r["reason"] for r in svc.core.rejections})[:5]
+            reasons = sorted({r.reason for r in svc.core.rejections})[:5]
         finally:
             child.stdin.close()
             child.wait(timeout=30)

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from robustloc.bridges.messages import Diagnostics, Estimate, MessageError, Plan
+from robustloc.bridges.messages import Diagnostics, Estimate, MessageError, Plan, Rejection
 from robustloc.bridges.signing import PayloadKeys
 from robustloc.errors import InputError, RobustlocError
 from robustloc.graphs.estimator import EstimateSnapshot, make_estimator
@@ -104,7 +104,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.world_origin_from: int | None = None
         self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
         self.counters: Counter = Counter()
-        self.rejections: deque = deque(maxlen=MAX_REJECTIONS)
+        #: the newest refusals, each checked once when made: diagnostics carries them as they are
+        self.rejections: deque[Rejection] = deque(maxlen=MAX_REJECTIONS)
         #: see DIAGNOSTICS_INTERVAL (0: a message for every refusal)
         self.diagnostics_interval = DIAGNOSTICS_INTERVAL
         self._diagnosed: dict[str, float] = {}   # rejection key -> clock s of its last message
@@ -141,7 +142,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         on diagnostics, at once if ``key`` had no message for ``diagnostics_interval`` s,
         else coalesced into the next (:meth:`publish_suppressed`)."""
         self.counters[f"rejected.{key}"] += 1
-        self.rejections.append({"key": key, "reason": reason, "time": time.time()})
+        self.rejections.append(Rejection(key=key, reason=reason, time=time.time()))
         log.info("rejected %s: %s", key, reason)
         if not publish:
             return
@@ -173,7 +174,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         return counters
 
     def diagnostics(self) -> Diagnostics:
-        return Diagnostics(counters=self.all_counters(), last_rejections=list(self.rejections), component="service",
+        return Diagnostics(counters=self.all_counters(), last_rejections=tuple(self.rejections), component="service",
                            time=time.time(), suppressed=dict(self._suppressed))
 
     def publish_diagnostics(self) -> None:

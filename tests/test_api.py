@@ -317,5 +317,6 @@ def test_a_repeated_start_or_resume_sends_nothing_and_a_budget_lowered_below_the
     change = next(e for e in events.values() if e.kind == "config" and e.payload.get("changes"))
     assert change.payload["changes"] == {"max_steps": steps - 1}
     ended = events[change.seq + 1]   # the same transaction
-    assert ended.kind == "mission" and ended.payload["state"] == "completed" and ended.payload["reason"] == status["reason"]
+    assert ended.kind == "mission" and ended.payload["state"] == "completed"
+    assert ended.payload["reason"] == status["reason"]
     assert ended.wall == change.wall

@@ -225,8 +225,8 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
             assert wait_until(lost, 4 * (timeout + grace) + 30), "never declared lost"
             # when the service gave the verdict (its refusal's wall time on the monotonic clock
             # of _heard), not when this thread, competing with the flood for the GIL, saw it
-            verdict = next(r for r in reversed(list(svc.core.rejections)) if "heartbeat lost" in r["reason"])
-            declared = verdict["time"] - (time.time() - time.monotonic())
+            verdict = next(r for r in reversed(list(svc.core.rejections)) if "heartbeat lost" in r.reason)
+            declared = verdict.time - (time.time() - time.monotonic())
             heard = svc._heard[1]
             # the bound holds whether the verdict came while still behind or just after a catch-up;
             # beyond it: the update in progress at the deadline and the one whose tick gives the

@@ -146,10 +146,10 @@ def test_a_rebooted_vehicle_is_never_commanded_again_and_the_other_goes_on(tmp_p
         assert REBOOT_CONFIRM <= t / 1000 <= REBOOT_CONFIRM + 0.5
         assert rig.sent_to(1)[n1:] == []        # no GUIDED, no arm, no target after the reboot
         assert rig.core.counters["vehicle.rebooted"] == 1
-        assert any("rebooted (its clock went back" in r["reason"] for r in rig.core.rejections)
+        assert any("rebooted (its clock went back" in r.reason for r in rig.core.rejections)
         # the bearings that came meanwhile are refused with a reason: the new clock's as a
         # minute out of order, the late one once the reboot is known; neither is used
-        reasons = [r["reason"] for r in rig.core.rejections]
+        reasons = [r.reason for r in rig.core.rejections]
         assert any("out of order by 60" in r for r in reasons)
         assert rig.core.counters["bearing.suspect"] == 1
         assert any(f"rebooted: bearing at {rig.t_ms[1] / 1000 - 0.5:.3f} s not used" in r for r in reasons)

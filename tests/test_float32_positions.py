@@ -99,7 +99,7 @@ def test_the_service_refuses_a_position_too_far_out_for_its_tolerance_with_a_cou
         _position(core, 1030.0, 0.0, 1000)
         vs = core.vehicles[1]
         assert core.counters["rejected.mavlink"] == 1 and not vs.telemetry and vs.first_position is None
-        reason = core.rejections[-1]["reason"]
+        reason = core.rejections[-1].reason
         assert "vehicle 1 LOCAL_POSITION_NED (1030, 0) m cannot be flown" in reason and "float32" in reason, reason
         assert any("float32" in r.reason for d in outputs.diagnostics for r in d.last_rejections)
         health = core.health(worker_alive=True)   # health says so while its positions are refused

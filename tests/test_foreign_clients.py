@@ -273,8 +273,8 @@ def test_a_write_under_a_wildcard_changes_nothing_and_is_one_counted_refusal(tmp
             assert svc.core.mission == "running" and svc.core.config == config
             assert svc.core.journal.appended == events
             assert all(svc.core.counters[f"rejected.{k}"] == 0 for k in ("config", "mission", "state", "health"))
-            assert [r["key"] for r in svc.core.rejections] == ["get"] * len(writes)
-            assert "exact key" in svc.core.rejections[-1]["reason"]
+            assert [r.key for r in svc.core.rejections] == ["get"] * len(writes)
+            assert "exact key" in svc.core.rejections[-1].reason
             # reads under a wildcard answer as before: each queryable once, under its own key
             everything = {str(r.ok.key_expr) for r in pair.b.get("robustloc/**", timeout=5.0) if r.ok}
             assert service_keys == sorted(k for k in everything if "/service/" in k)
@@ -392,7 +392,7 @@ def test_only_the_canonical_bearing_key_is_a_vehicles_key(tmp_path):
             state_key = keys.service_queryable("robustloc", "state")
             assert wait_until(lambda: query_json(pair.b, state_key)["counters"].get("rejected.bearing") == 6 and
                               query_json(pair.b, state_key)["counters"].get("bearing.accepted") == 1, 20)
-            reasons = [r["reason"] for r in list(svc.core.rejections)]
+            reasons = [r.reason for r in list(svc.core.rejections)]
             for key in odd:
                 assert any(r.startswith(f"bearing on {key[:80]!r}: not a vehicle's bearing key") for r in reasons), key
             assert all(p.is_alive() for p in svc._pumps)

@@ -41,7 +41,7 @@ def test_a_reused_bearing_key_with_another_value_is_a_conflict(tmp_path):
         core.flush(10.0)
         assert journal.count("bearing") == n
         assert core.counters["bearing.already_journaled"] == 1 and core.counters["bearing.conflict"] == 1
-        assert "conflict" in core.rejections[-1]["reason"]
+        assert "conflict" in core.rejections[-1].reason
         core.handle_bearing_payload(1, _b(1.0, -0.9, 8), 10.0)       # another seq: a bearing of its own
         core.flush(10.0)
         assert journal.count("bearing") == n + 1
@@ -49,7 +49,7 @@ def test_a_reused_bearing_key_with_another_value_is_a_conflict(tmp_path):
         core.mission = Mission.COMPLETED
         core.handle_bearing_payload(1, _b(1.0, 2.0, 9), 10.0)        # after the mission: refused
         core.flush(10.0)
-        assert journal.count("bearing") == n + 1 and "mission completed" in core.rejections[-1]["reason"]
+        assert journal.count("bearing") == n + 1 and "mission completed" in core.rejections[-1].reason
         after = None if core.snapshot.source is None else core.snapshot.source
         assert (before is None and after is None) or np.array_equal(before, after)   # the estimate did not move
     finally:
@@ -94,7 +94,7 @@ def test_the_first_pose_time_is_no_read_of_the_spilled_history(tmp_path, monkeyp
         assert vs.pose_times[0] == 3.0 and reads, "the first pose time is not in the file: nothing tested"
         reads.clear()
         core.handle_bearing_payload(1, _b(1.5, 0.3, 1), 10.0)     # before the first pose: refused
-        assert "predates" in core.rejections[-1]["reason"] and "(3.000 s)" in core.rejections[-1]["reason"]
+        assert "predates" in core.rejections[-1].reason and "(3.000 s)" in core.rejections[-1].reason
         n = len(core.rejections)
         core.handle_bearing_payload(1, _b(4.5, 0.3, 2), 10.0)     # after the last pose: taken
         assert len(core.rejections) == n
@@ -164,7 +164,7 @@ def test_planner_budget_bounds_a_plan_and_a_journaled_oversized_setting_is_refus
     with Journal(path) as j:
         core = ServiceCore(config, j, Outputs(), clock=lambda: 10.0)
         assert core.config.candidates == 360 and core.counters["restore.config_refused"] == 1
-        assert "refused on restore" in core.rejections[-1]["reason"]
+        assert "refused on restore" in core.rejections[-1].reason
     assert json.loads(json.dumps(core.state()["counters"]))["restore.config_refused"] == 1
 
 
@@ -291,7 +291,7 @@ def test_a_bearing_still_ahead_of_the_telemetry_at_its_hold_timeout_moves_no_pos
             core.flush(wall)
         assert wall - 10.0 > HOLD_TIMEOUT
         assert core.counters["bearing.ahead_of_telemetry"] == 1 and core.counters["rejected.bearing"] == 1
-        assert "ahead of its telemetry" in core.rejections[-1]["reason"]
+        assert "ahead of its telemetry" in core.rejections[-1].reason
         assert not core.vehicles[1].held
         rows = [(e.payload["seq"], e.payload["pose_index"], e.payload["time"]) for e in journal.events(("bearing",))]
         assert [s for s, _k, _t in rows] == list(range(101, 116))       # every own bearing, not the future one

@@ -54,7 +54,7 @@ def test_a_vehicle_without_bearings_is_held_after_a_bounded_number_of_moves_and_
             assert any(r.startswith("vehicle 1: no bearings") for r in health["reasons"]), health["reasons"]
             # its own HOLD: no operator took it
             assert vs.control == Control.SERVICE and health["vehicles_paused_by_operator"] == []
-            assert any("vehicle 1: no bearings" in r["reason"] for r in svc.core.rejections)
+            assert any("vehicle 1: no bearings" in r.reason for r in svc.core.rejections)
             # held: several bearing timeouts pass without a target
             t0 = time.monotonic()
             while time.monotonic() - t0 < 4 * config.bearing_timeout:

@@ -234,7 +234,7 @@ def test_only_the_services_own_origin_request_acks_count_as_its_own(tmp_path):
         # a ground station's request acked before the service asked: an ack like any other
         _send(core, 1, lambda m: m.command_ack_encode(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_DENIED))
         assert core.counters["vehicle.request_message_refused"] == 0
-        assert "refused command 512" in core.rejections[-1]["reason"]
+        assert "refused command 512" in core.rejections[-1].reason
         _send(core, 1, lambda m: m.command_ack_encode(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED))
         assert core.counters["vehicle.request_message_accepted"] == 0
         core.tick(10.0 + 2 * core.config.command_retry)
@@ -245,9 +245,9 @@ def test_only_the_services_own_origin_request_acks_count_as_its_own(tmp_path):
         n = len(core.rejections)
         _send(core, 1, lambda m: m.command_ack_encode(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_DENIED))
         assert core.counters["vehicle.request_message_refused"] == 1         # the answer to ours
-        assert len(core.rejections) == n + 1 and "GPS_GLOBAL_ORIGIN" in core.rejections[-1]["reason"]
+        assert len(core.rejections) == n + 1 and "GPS_GLOBAL_ORIGIN" in core.rejections[-1].reason
         _send(core, 1, lambda m: m.command_ack_encode(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_DENIED))
         assert core.counters["vehicle.request_message_refused"] == 1         # answered already: not ours
-        assert "refused command 512" in core.rejections[-1]["reason"]
+        assert "refused command 512" in core.rejections[-1].reason
     finally:
         journal.close()

@@ -374,11 +374,11 @@ def test_acl_lets_only_the_operator_change_the_service_and_the_sensor_publish_be
         assert svc.core.config.candidates == candidates and svc.core.counters["config.changes"] == 0
         assert svc.core.mission != "stopped"
         assert bearing_rejections() == before
-        assert not any("unknown vehicle 7" in r["reason"] for r in svc.core.rejections)
+        assert not any("unknown vehicle 7" in r.reason for r in svc.core.rejections)
         # the same from the identities allowed to: the sensor's bearing arrives (and is counted
         # as of an unknown vehicle), the operator's change is applied
         assert wait_until(lambda: put_bearing(sessions["sensor"], 8) or bearing_rejections() > before, 5, 0.1)
-        assert any("unknown vehicle 8" in r["reason"] for r in svc.core.rejections)
+        assert any("unknown vehicle 8" in r.reason for r in svc.core.rejections)
         reply = _answers(sessions["operator"], "config", {"candidates": 100}, 10)
         assert reply and reply[0]["ok"] is True and svc.core.config.candidates == 100
         assert svc.wait(timeout=60), "mission under ACL did not complete"

@@ -206,7 +206,7 @@ def test_mission_pause_resume_and_bearing_rejections(tmp_path):
             pub.put(Bearing(vehicle=1, time=-100.0, azimuth=0.1, frame="world", sigma=0.1).to_bytes())
             pub.put(Bearing(vehicle=1, time=1e6, azimuth=0.1, frame="world", sigma=0.1).to_bytes())
             assert wait_until(lambda: svc.core.counters["rejected.bearing"] >= 4, 5)
-            reasons = " | ".join(r["reason"] for r in svc.core.rejections)
+            reasons = " | ".join(r.reason for r in svc.core.rejections)
             assert "undecodable" in reasons and "vehicle 7 published on vehicle 1's key" in reasons
             assert "out of order" in reasons and "ahead of" in reasons
             bad = query_json(m.pair.b, keys.service_queryable("robustloc", "mission"), {"command": "jump"})

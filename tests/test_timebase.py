@@ -126,7 +126,7 @@ def test_a_unix_bearing_waits_for_system_time_then_maps_and_a_boot_bearing_in_un
         assert [ev["time"] for kind, _v, ev in core._staged if kind == "bearing"] == [pytest.approx(2.001)]
         # a Unix time sent as boot time: refused, and the reason says what it looks like
         core.handle_bearing_payload(1, _bearing(unix + 3.0), 10.0)
-        assert "clock" in core.rejections[-1]["reason"] and "Unix" in core.rejections[-1]["reason"]
+        assert "clock" in core.rejections[-1].reason and "Unix" in core.rejections[-1].reason
         with pytest.raises(MessageError, match="clock"):
             Bearing(vehicle=1, time=1.0, azimuth=1.0, frame="world", sigma=0.1, clock="gps")
     finally:
@@ -166,7 +166,7 @@ def test_a_unix_bearing_from_a_clock_an_hour_off_is_refused_naming_the_sensors_c
         assert [ev["time"] for kind, _v, ev in core._staged if kind == "bearing"] == [pytest.approx(2.051)]
         staged = list(core._staged)
         core.handle_bearing_payload(1, _bearing(unix + 0.08 + offset, "unix"), 10.0)
-        reason = core.rejections[-1]["reason"]
+        reason = core.rejections[-1].reason
         assert core.counters["rejected.bearing"] == 1 and core._staged == staged
         assert f"Unix time {unix + 0.08 + offset:.3f} s" in reason, reason
         assert "SYSTEM_TIME" in reason and "synchronised with the autopilot's GPS time" in reason, reason
@@ -183,7 +183,7 @@ def test_a_unix_bearing_that_waited_for_the_first_position_is_refused_in_the_sen
         core.handle_bearing_payload(1, _bearing(unix - 3600.0, "unix"), 10.0)
         assert core.counters["bearing.before_position"] == 1 and core.counters["rejected.bearing"] == 0
         core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(2000, 0.0, 0.0, 0, 0, 0, 0)), 10.0)
-        reason = core.rejections[-1]["reason"]
+        reason = core.rejections[-1].reason
         assert core.counters["rejected.bearing"] == 1
         assert reason.startswith(f"Unix time {unix - 3600.0:.3f} s predates vehicle 1's first position"), reason
         assert "synchronised with the autopilot's GPS time" in reason, reason
