@@ -47,7 +47,6 @@ from __future__ import annotations
 import collections
 import logging
 import math
-import re
 import time
 
 import gtsam
@@ -65,7 +64,7 @@ from robustloc.graphs.factors import (
     robust_weight,
 )
 from robustloc.graphs.batch import range_profile, source_chi2
-from robustloc.graphs.graph_recovery import REPORT_CHI2, GraphEstimatorRecovery, range_unresolved
+from robustloc.graphs.graph_recovery import REPORT_CHI2, GraphEstimatorRecovery, gtsam_error, range_unresolved
 from robustloc.graphs.keys import SOURCE_KEY, describe_key, pose_key  # noqa: F401 (public here too)
 from robustloc.graphs.models import wrap_angle
 from robustloc.graphs.records import (  # noqa: F401  (the estimators' public records, importable from here)
@@ -589,12 +588,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
             result = self._smoother.getISAM2Result()
             indices = list(result.getNewFactorsIndices())
         except RuntimeError as exc:
-            msg = str(exc)
-            mt = re.search(r"variable\s+(\d+)", msg)
-            var = describe_key(int(mt.group(1))) if mt else None
-            first = msg.strip().splitlines()[0] if msg.strip() else type(exc).__name__
-            raise EstimationError(f"GTSAM: {first}" + (f" (near {var})" if var else ""), variable=var,
-                                  indeterminate="Indeterminant" in msg or "Indeterminate" in msg) from exc
+            raise gtsam_error(exc) from exc
         # bookkeeping only after GTSAM accepted the update
         for key in latest:
             if key in self._pose_tick:

@@ -12,15 +12,16 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 
 import gtsam
 import numpy as np
 
-from robustloc.errors import ObservabilityError
+from robustloc.errors import EstimationError, ObservabilityError
 from robustloc.graphs.archive import BearingArchive
 from robustloc.graphs.batch import range_profile, solve_source, solve_source_gated, source_chi2
 from robustloc.graphs.factors import odometry_factor
-from robustloc.graphs.keys import SOURCE_KEY, pose_key
+from robustloc.graphs.keys import SOURCE_KEY, describe_key, pose_key
 from robustloc.graphs.models import azimuth, azimuth_gradient, wrap_angle
 from robustloc.graphs.records import BearingRecord
 
@@ -45,6 +46,17 @@ def range_unresolved(rise: float, factors: tuple[float, float]) -> str:
     if rise < 0:
         return f"range not yet resolved: chi2 falls by {-rise:.2f} {at} (the bearings fit another range better)"
     return f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} {at}"
+def gtsam_error(exc: RuntimeError, what: str = "GTSAM") -> EstimationError:
+    """GTSAM's RuntimeError as an EstimationError: its first line, the variable it names
+    (``source``, ``pose v1#12``) and whether it called the linear system indeterminate."""
+    msg = str(exc)
+    mt = re.search(r"variable\s+(\d+)", msg)
+    var = describe_key(int(mt.group(1))) if mt else None
+    first = msg.strip().splitlines()[0] if msg.strip() else type(exc).__name__
+    return EstimationError(f"{what}: {first}" + (f" (near {var})" if var else ""), variable=var,
+                           indeterminate="Indeterminant" in msg or "Indeterminate" in msg)
+
+
 #: bisection steps of the range floor's search (``GraphEstimatorRecovery._near_range``)
 RANGE_FLOOR_STEPS = 4
 #: directions of the range floor's first profile grid (within +-60 deg; the entry test's: 241)
@@ -115,7 +127,10 @@ class GraphEstimatorRecovery:
         got = self._committed_joint(v) if v is not None else None
         if got is not None:
             return got[1][2:, 2:].copy()
-        return np.asarray(self._smoother.marginalCovariance(SOURCE_KEY), dtype=float).copy()
+        try:
+            return np.asarray(self._smoother.marginalCovariance(SOURCE_KEY), dtype=float).copy()
+        except RuntimeError as exc:   # an update GTSAM took whose marginal it cannot factor
+            raise gtsam_error(exc, "GTSAM source marginal") from exc
 
     def _is_outlier(self, rec: BearingRecord) -> bool:
         """The gate: |predicted residual| > outlier_gate x its predicted std."""

@@ -678,3 +678,64 @@ def test_an_indeterminate_system_qr_also_refuses_is_a_named_failure_rolled_back(
         est.add_bearing(1, azimuth(SOURCE, u + [0.01, 0.01 * (k + 1)]))
         s2 = est.update()
     assert s2.failure == "" and s2.observable and est.qr_switches == 1
+
+
+def test_a_source_marginal_gtsam_cannot_factor_after_an_update_it_took_switches_to_qr():
+    """iSAM2 takes the update, then calls the source's marginal indeterminate (the joint one
+    too): update() must not raise GTSAM's RuntimeError (the service's worker died of it);
+    the estimator rebuilds with QR, loses nothing and goes on."""
+    est = E.GraphEstimator()
+    snaps, u = drive(est, 40, seed=6)
+    good = snaps[-1]
+    message = f"\nIndeterminate linear system detected while working near variable\n{E.SOURCE_KEY} (Symbol: s0).\n"
+
+    class MarginalFails:
+        """The real smoother, except that its next source marginals raise GTSAM's error."""
+
+        def __init__(self, real):
+            self.real = real
+
+        def marginalCovariance(self, key):
+            raise RuntimeError(message)
+
+        def getISAM2(self):
+            real = self.real.getISAM2()
+
+            class Joint:
+                def jointMarginalCovariance(self, keys):
+                    raise RuntimeError(message)
+
+                def __getattr__(self, name):
+                    return getattr(real, name)
+            return Joint()
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+
+    est._smoother = MarginalFails(est._smoother)
+    est.add_odometry(1, [0.01, 0.0])
+    est.add_bearing(1, 1.2)
+    s = est.update()
+    assert est.qr_switches == 1 and est._factorization == "QR" and est.failures == 0
+    assert s.failure == "" and s.bearings == good.bearings + 1
+    assert s.observable and np.linalg.norm(s.source - good.source) < 0.2
+
+
+def test_steps_far_longer_than_the_range_never_raise_out_of_the_estimator(monkeypatch):
+    """A valid scenario (10 km steps, the source 1 m away): iSAM2 took step 98's update of
+    this run and then could not factor the source's marginal; the run's estimator raised
+    GTSAM's RuntimeError (the comparison counted an estimator exception, the service's worker
+    would have died). Now it rebuilds with QR and the run goes on."""
+    from dataclasses import replace
+
+    import robustloc.sim.compare_run as cr
+    from robustloc.sim.scenarios import PRESETS
+
+    made = []
+    real_make = cr.make_estimator
+    monkeypatch.setattr(cr, "make_estimator", lambda *a, **k: made.append(real_make(*a, **k)) or made[-1])
+    scn = replace(PRESETS["paper-2016"], name="huge-step", step=10000.0)
+    res = cr.simulate_run(cr.RunSpec(scn, "posterior-d", "graph", 1, 0, 98))
+    assert res.crash == ""
+    assert made[0].qr_switches == 1          # the path taken: the marginal's indeterminate system
+    assert np.isfinite(res.rows[-1][9])
