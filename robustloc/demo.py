@@ -173,6 +173,9 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
         sims = [SitlVehicle(scenario, SitlConfig(vehicle=v, seed=opts.seed, lockstep=True, prefix=opts.prefix,
                                                  camera=opts.camera, goniometer=not opts.camera),
                             session=veh_session) for v in vehicles]
+        rover_failed = threading.Event()     # a rover's loop ended: its stop() says why
+        for sim in sims:
+            sim.add_failure_sink(lambda exc: rover_failed.set())
         bridges = [VisionBridge(veh_session, v, opts.prefix) for v in vehicles] if opts.camera else []
         svc = Service(config, session=svc_session, tlog_dir=opts.out)
         if view is not None:
@@ -196,6 +199,8 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                         break
                     if svc.error is not None:
                         raise RobustlocError(f"service worker died: {svc.error}")
+                    if rover_failed.is_set():
+                        break             # leaving the block stops the rovers, the failed one raising
                 state = svc.snapshot()
         for bridge in bridges:
             bridge.close()

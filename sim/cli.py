@@ -103,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
         if args.signing_key:
             signing = SigningConfig(key_file=args.signing_key, allow_unsigned=frozenset(args.allow_unsigned))
         vehicle = SitlVehicle(scenario, config, session=session, signing=signing)
+        vehicle.add_failure_sink(lambda exc: stop.set())   # its loop ended: stop() says why, exit 1
         logger.info("sim: vehicle %d, scenario %s, %s, seed %s (noise entropy %s)", args.vehicle, scenario.name,
                     "lockstep" if args.lockstep else "realtime", vehicle.rover.seed, vehicle.rover.seed_sequence.entropy)
         previous = stop_on_signals(stop)

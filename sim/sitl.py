@@ -88,6 +88,7 @@ class SitlVehicle:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
+        self._failure_sinks: list[Callable[[BaseException], None]] = []
 
     # sinks for in-process users (call before start)
     def add_truth_sink(self, sink: Callable[[bytes], None]) -> None:
@@ -95,6 +96,16 @@ class SitlVehicle:
 
     def add_bearing_sink(self, sink: Callable[[BearingReading], None]) -> None:
         self.rover.bearing_sinks.append(sink)
+
+    def add_failure_sink(self, sink: Callable[[BaseException], None]) -> None:
+        """Called (from the rover's thread) with the error that ended its loop; :meth:`stop`
+        then raises it as a TransportError. A caller waiting on the mission wakes on it."""
+        self._failure_sinks.append(sink)
+
+    @property
+    def error(self) -> BaseException | None:
+        """The error that ended the rover's loop (None while it runs or after a clean stop)."""
+        return self._error
 
     def add_camera_sink(self, sink: Callable[[BearingReading, bytes], None]) -> None:
         """Frames (needs ``config.camera``): the reading the picture shows and the encoded bytes."""
@@ -201,6 +212,8 @@ class SitlVehicle:
         except Exception as exc:  # surfaced by stop(); the thread must not die silently
             logger.exception("SITL rover loop failed")
             self._error = exc
+            for sink in self._failure_sinks:
+                sink(exc)
 
     def _drain(self, wall: float) -> None:
         while True:
@@ -226,7 +239,7 @@ class SitlVehicle:
         self._close_owned()
         if self._error is not None:
             err, self._error = self._error, None
-            raise TransportError(f"SITL rover loop failed: {err}") from err
+            raise TransportError(f"vehicle {self.config.vehicle}: SITL rover loop failed: {err}") from err
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the loop ends (stop() from another thread); True if it ended."""

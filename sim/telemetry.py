@@ -45,6 +45,19 @@ _FTP_ERR_UNKNOWN, _FTP_ERR_NOT_FOUND = 7, 10
 
 # --- messages ------------------------------------------------------------------------------
 
+#: the integer velocity fields' ranges: GLOBAL_POSITION_INT's vx, vy (int16 cm/s) and
+#: GPS_RAW_INT's vel (uint16 cm/s, whose UINT16_MAX says "unknown")
+_INT16_RANGE = (-(2**15), 2**15 - 1)
+_GPS_VEL_RANGE = (0, 2**16 - 2)
+
+
+def centi(value: float, bounds: tuple[int, int]) -> int:
+    """``value`` x 100 rounded, saturated to an integer field's ``bounds``: a speed past the
+    field (a step of kilometres the default CRUISE_SPEED drives in 0.1 s) is reported at the
+    field's end, never packed out of range (struct.error ended the SITL's loop)."""
+    return min(max(int(round(value * 100)), bounds[0]), bounds[1])
+
+
 def base_mode(mode: Mode, armed: bool) -> int:
     """HEARTBEAT.base_mode (MAV_MODE_FLAG_*) of ``mode``."""
     base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -108,8 +121,8 @@ def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsaf
         lat, lon = latlon(belief, origin)
         hdg = int(round(math.degrees(heading) * 100)) % 36000
         return mav.global_position_int_encode(t, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                              int(round(origin[2] * 1000)), 0, int(round(velocity[0] * 100)),
-                                              int(round(velocity[1] * 100)), 0, hdg)
+                                              int(round(origin[2] * 1000)), 0, centi(velocity[0], _INT16_RANGE),
+                                              centi(velocity[1], _INT16_RANGE), 0, hdg)
     if name == "SYS_STATUS":
         sensors = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                    | M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_GPS
@@ -131,7 +144,7 @@ def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsaf
         cog = int(round(math.degrees(heading) * 100)) % 36000
         return mav.gps_raw_int_encode(int(unix_us), M.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
                                       int(round(lon * 1e7)), int(round(origin[2] * 1000)), 121, 65535,
-                                      int(round(speed * 100)), cog, 10)
+                                      centi(speed, _GPS_VEL_RANGE), cog, 10)
     return None
 
 

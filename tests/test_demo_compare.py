@@ -58,3 +58,27 @@ def test_a_demo_that_never_resolves_the_range_says_so(tmp_path):
     assert result.completed and not result.observable and result.sigma_axes is None
     assert result.estimate_reason.startswith("range not yet resolved")
     assert "observable                    no: range not yet resolved" in result.table()
+
+
+def test_a_demo_whose_rover_fails_ends_at_once_naming_it(tmp_path, monkeypatch):
+    """A rover's loop raising mid-mission (here its telemetry, once the vehicle has moved) ends
+    the demo with the rover's error at once; it used to wait out --timeout (600 s) for a
+    mission the dead rover could not finish."""
+    import time
+
+    from robustloc.errors import TransportError
+    from robustloc.sim import telemetry
+
+    real = telemetry.build
+
+    def failing(mav, name, **kw):
+        if name == "LOCAL_POSITION_NED" and math.hypot(*kw["belief"][:2]) > 0.025:   # a few steps out
+            raise ValueError("injected telemetry fault")
+        return real(mav, name, **kw)
+
+    monkeypatch.setattr(telemetry, "build", failing)
+    t0 = time.monotonic()
+    with pytest.raises(TransportError, match="vehicle 1: SITL rover loop failed: injected telemetry fault"):
+        run_demo_mission(DemoOptions(out=tmp_path / "demo", steps=120, criterion="adaptive-d", quiet=True,
+                                     timeout=120.0))
+    assert time.monotonic() - t0 < 60

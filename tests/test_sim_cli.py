@@ -98,3 +98,25 @@ def test_a_fleets_rovers_draw_independent_noise_and_meet_the_comparisons():
     assert draws(RoverMotion(fleet, vehicle=3, seed=again.seed).seed_sequence) == draws(again.seed_sequence)
     assert draws(RoverMotion(PRESETS["paper-2016"], vehicle=2, seed=7).seed_sequence) == draws(one.seed_sequence)
     assert np.isfinite(firsts[2][0]).all()
+
+
+def test_a_rover_loop_that_fails_ends_the_sim_at_once_in_one_line(capsys, monkeypatch):
+    """The rover's loop raising (here its telemetry) ends `robustloc sim` with one line and
+    exit 1 at once; it used to keep the process up, silent, until --duration or a signal."""
+    import time
+
+    from robustloc.sim import telemetry
+
+    real = telemetry.build
+
+    def failing(mav, name, **kw):
+        if name == "LOCAL_POSITION_NED":
+            raise ValueError("injected telemetry fault")
+        return real(mav, name, **kw)
+
+    monkeypatch.setattr(telemetry, "build", failing)
+    t0 = time.monotonic()
+    assert main(["sim", "--no-zenoh", "--udp", f"udpout:127.0.0.1:{free_port('udp')}", "--duration", "120"]) == 1
+    assert time.monotonic() - t0 < 60
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "robustloc sim: error: vehicle 1: SITL rover loop failed: injected telemetry fault", err

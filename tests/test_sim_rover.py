@@ -8,6 +8,7 @@ import queue
 import socket
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -348,6 +349,50 @@ def _gcs_msg(builder: str, *args):
     # through the real codec: pack, parse back
     buf = msg.pack(mav)
     return M.MAVLink(None).decode(bytearray(buf))
+
+
+class Packing(Recorder):
+    """A transport that packs every message with pymavlink's codec (as the links do) and keeps it parsed back."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def send(self, msg) -> None:
+        self.msgs.append(M.MAVLink(None).decode(bytearray(msg.pack(self.mav))))
+
+
+def test_core_a_speed_past_the_integer_velocity_fields_is_reported_saturated():
+    """A valid 10 km step, driven at the default CRUISE_SPEED (a step in 0.1 s): 100 km/s
+    does not fit GLOBAL_POSITION_INT's int16 cm/s nor GPS_RAW_INT's uint16; packing it
+    raised struct.error and ended the SITL's loop. The fields saturate instead."""
+    rover = Rover(replace(PAPER, name="km", step=10000.0, source=(0.0, 20000.0)), seed=1,
+                  params={"SR0_POSITION": 50, "SR0_EXT_STAT": 50})
+    rec = Packing()
+    rover.transports.append(rec)
+    rover.start(0.0)
+    rover.set_mode(GUIDED)
+    rover.arm(True)
+    rover.handle(_gcs_msg("set_position_target_local_ned", 0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3580,
+                          10000.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0.0)
+    wall = 0.0
+    while rover.busy:
+        rover.advance(20_000, wall)
+        wall += 0.02
+        rover.service(wall)
+    moving = [m for m in rec.of("GLOBAL_POSITION_INT") if m.vx]
+    assert moving and all(m.vx == 2**15 - 1 and m.vy == 0 for m in moving)     # north at the field's end
+    assert rover.belief[0] == pytest.approx(10000.0, rel=0.02)
+    rover.handle(_gcs_msg("set_position_target_local_ned", 0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3580,
+                          rover.belief[0], -10000.0, 0, 0, 0, 0, 0, 0, 0, 0, 0), wall)
+    while rover.busy:
+        rover.advance(20_000, wall)
+        wall += 0.02
+        rover.service(wall)
+    west = [m for m in rec.of("GLOBAL_POSITION_INT") if m.vy < 0]
+    assert west and all(m.vy == -(2**15) for m in west)
+    gps = [m.vel for m in rec.of("GPS_RAW_INT") if m.vel]
+    assert gps and set(gps) == {2**16 - 2}          # UINT16_MAX would say "unknown"
 
 
 def test_core_body_frame_stationary_bearings_and_offsets():
