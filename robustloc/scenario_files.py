@@ -112,16 +112,31 @@ def check_numeric_keys(values, where: str) -> None:
             raise ConfigError(f"{where}: {key} must be {_range_text(lo, lo_ok, hi, hi_ok, unit)}, got {v!r}")
 
 
-def read_scenario_file(path: str | Path) -> dict:
-    """The keys of a TOML scenario file (ConfigError naming the file if unreadable)."""
+def read_toml(path: str | Path, what: str) -> dict:
+    """The tables of the TOML file at ``path``: the one reader of robustloc's files (scenario,
+    grid and service config files); ``what`` names the kind in its ConfigError, one line,
+    when the file is missing, unreadable, not UTF-8 (tomllib's UnicodeDecodeError, no
+    TOMLDecodeError) or not valid TOML."""
     path = Path(path)
     try:
         with path.open("rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError as exc:
-        raise ConfigError(f"scenario file not found: {path}") from exc
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"cannot read scenario file {path}: {exc}") from exc
+        raise ConfigError(f"{what} not found: {path}") from exc
+    except PermissionError as exc:
+        raise ConfigError(f"{what} not readable: {path}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{what} {path} is not UTF-8 text, as TOML must be: byte 0x{exc.object[exc.start]:02x} "
+                          f"at offset {exc.start}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} {path} is not valid TOML: {exc}") from exc
+    except OSError as exc:
+        raise ConfigError(f"cannot read {what} {path}: {exc}") from exc
+
+
+def read_scenario_file(path: str | Path) -> dict:
+    """The keys of a TOML scenario file (ConfigError naming the file if unreadable)."""
+    return read_toml(path, "scenario file")
 
 
 def scenario_path(name_or_path: str | Path, presets) -> Path | None:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -34,7 +33,7 @@ from robustloc.graphs.mission import MissionModel
 from robustloc.graphs.planner import REFINE_SCORED
 from robustloc.graphs.records import BEARING_STD_MAX, EstimatorConfig
 from robustloc.graphs.policy import canonical_rule_name, parse_rule
-from robustloc.scenario_files import STEP_RANGE_M, load_mission
+from robustloc.scenario_files import STEP_RANGE_M, load_mission, read_toml
 
 log = logging.getLogger(__name__)
 
@@ -313,17 +312,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     warnings: list[str] = []
     if path is not None:
         p = Path(path)
-        try:
-            with p.open("rb") as fh:
-                raw = tomllib.load(fh)
-        except FileNotFoundError as exc:
-            raise ConfigError(f"config file not found: {p}") from exc
-        except PermissionError as exc:
-            raise ConfigError(f"config file not readable: {p}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {p} is not valid TOML: {exc}") from exc
-        except OSError as exc:
-            raise ConfigError(f"cannot read config file {p}: {exc}") from exc
+        raw = read_toml(p, "config file")
         known = set(setting_names())
         for section, body in raw.items():
             if section == "service" and isinstance(body, dict):

@@ -32,11 +32,11 @@ Every scenario's arguments and output folder are checked before the first run.
 from __future__ import annotations
 
 import json
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from robustloc.errors import ConfigError
+from robustloc.scenario_files import read_toml
 from robustloc.sim.compare import (
     DEFAULT_CANDIDATES,
     ESTIMATORS,
@@ -94,13 +94,7 @@ def load_grid(path: str | Path, overrides: dict | None = None) -> Grid:
     (:func:`robustloc.sim.scenarios.check_folder_name`), and no two may be the same folder
     (names equal but for letter case count as the same, as on a case-insensitive disk)."""
     path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"grid file not found: {path}") from None
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"cannot read grid file {path}: {exc}") from exc
+    data = read_toml(path, "grid file")
     unknown = sorted(set(data) - set(GRID_KEYS))
     if unknown:
         raise ConfigError(f"grid file {path}: unknown keys {', '.join(unknown)}; known: {', '.join(GRID_KEYS)}")

@@ -63,12 +63,20 @@ UNKNOWN_JSON5 = '{ mode: "peer", bogus: 3 }\n'
     (["demo", "--timeout", "0", "--out", "{tmp}/out"], "--timeout"),
     (["demo", "--timeout", "-1", "--out", "{tmp}/out"], "--timeout"),
     (["client", "--zenoh-connect", "tcp/127.0.0.1:{free_port}", "watch", "--wait", "-1"], "--wait"),
+    # a TOML file that is not UTF-8 (Latin-1 text): every reader of robustloc's TOML files
+    (["serve", "--config", "{tmp}/latin1.toml", "--journal", "{tmp}/j.db"], "is not UTF-8 text"),
+    (["serve", "--scenario", "{tmp}/latin1.toml", "--journal", "{tmp}/j.db"], "is not UTF-8 text"),
+    (["compare", "--scenario", "{tmp}/latin1.toml", "--out", "{tmp}/out"], "is not UTF-8 text"),
+    (["compare", "--grid", "{tmp}/latin1.toml", "--out", "{tmp}/out"], "is not UTF-8 text"),
+    (["demo", "--scenario", "{tmp}/latin1.toml", "--out", "{tmp}/out"], "is not UTF-8 text"),
+    (["sim", "--scenario", "{tmp}/latin1.toml", "--no-zenoh", "--udp", "udpout:127.0.0.1:9"], "is not UTF-8 text"),
 ])
 def test_bad_command_lines_are_one_line_errors_and_write_nothing(tmp_path, capsys, argv, says):
     (tmp_path / "afile").write_text("")
     (tmp_path / "bad.json5").write_text(BAD_JSON5)
     (tmp_path / "unknown.json5").write_text(UNKNOWN_JSON5)
     (tmp_path / "typo.toml").write_text("[service]\ncandiates = 90\n")
+    (tmp_path / "latin1.toml").write_bytes('# café\nstep = 0.01\n'.encode("latin-1"))
     (tmp_path / "loose.key").write_bytes(bytes(32))
     (tmp_path / "loose.key").chmod(0o644)
     held = journal_module._lock_single_writer(tmp_path / "held.db")   # another service's lock
