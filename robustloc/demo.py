@@ -50,6 +50,7 @@ from robustloc.service.foxglove import FAN_CANDIDATES, FoxgloveView, add_foxglov
 from robustloc.service.foxglove import subscribe as subscribe_view
 from robustloc.service.journal import check_creatable_dir, make_dir
 from robustloc.sim.plots import map_axes
+from robustloc.sim.report import metre_decimals
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
@@ -94,6 +95,7 @@ class DemoResult:
     truth: list = field(default_factory=list)
     observable: bool = False
     estimate_reason: str = ""   # why the source is not observable (the estimator's reason), or ""
+    initial_range: float = 0.0  # m, the vehicles' mean start range: the decimals of the table's metres
 
     def to_json(self) -> dict[str, Any]:
         return {"steps": self.steps, "error": self.error, "criterion": self.criterion, "wall_s": self.wall_s,
@@ -102,10 +104,11 @@ class DemoResult:
                 "reason": self.reason, "observable": self.observable, "estimate_reason": self.estimate_reason}
 
     def table(self) -> str:
-        est = "-" if self.estimate is None else f"({self.estimate[0]:.4f}, {self.estimate[1]:.4f}) m"
-        axes = "-" if self.sigma_axes is None else f"{self.sigma_axes[0]:.4f} m x {self.sigma_axes[1]:.4f} m"
-        rows = [("estimate", est), ("true source", f"({self.source[0]:.4f}, {self.source[1]:.4f}) m"),
-                ("error", "-" if self.error is None else f"{self.error:.4f} m"),
+        nd = metre_decimals(self.initial_range)
+        est = "-" if self.estimate is None else f"({self.estimate[0]:.{nd}f}, {self.estimate[1]:.{nd}f}) m"
+        axes = "-" if self.sigma_axes is None else f"{self.sigma_axes[0]:.{nd}f} m x {self.sigma_axes[1]:.{nd}f} m"
+        rows = [("estimate", est), ("true source", f"({self.source[0]:.{nd}f}, {self.source[1]:.{nd}f}) m"),
+                ("error", "-" if self.error is None else f"{self.error:.{nd}f} m"),
                 ("observable", "yes" if self.observable else f"no: {self.estimate_reason or 'no estimate'}"),
                 ("covariance ellipse (1 sigma)", axes), ("steps", str(self.steps)),
                 ("bearings", str(self.bearings)), ("criterion", self.criterion),
@@ -229,7 +232,8 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                                 + (f": {mission['reason']}" if mission.get("reason") else "") + ")"
                                 if timed_out else mission.get("reason", "")),
                         truth=truth, observable=bool(est.get("observable")),
-                        estimate_reason=str(est.get("reason") or ""))
+                        estimate_reason=str(est.get("reason") or ""),
+                        initial_range=float(np.mean(np.hypot(*(scenario.starts - scenario.source_array).T))))
     (opts.out / "result.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
     plot_trajectory(result, est.get("source_cov"), opts.out / "trajectory.png", scenario)
     return result
@@ -266,7 +270,7 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
                     label="3-sigma ellipse")
     map_axes(ax)
     ax.set_aspect("equal", adjustable="datalim")
-    err = "-" if result.error is None else f"{result.error:.4f} m"
+    err = "-" if result.error is None else f"{result.error:.{metre_decimals(result.initial_range)}f} m"
     n = scenario.n_vehicles
     steps = f"{result.steps} steps" if n == 1 else f"{result.steps // n} steps x {n} vehicles"
     ax.set_title(f"robustloc demo: {scenario.name}, {result.criterion}, {steps}, error {err}")

@@ -497,6 +497,15 @@ def _ci(v, ci, nd=4):
     return f"{_f(v, nd)} [{_f(ci[0], nd)}, {_f(ci[1], nd)}]"
 
 
+def metre_decimals(scale: float) -> int:
+    """Decimals of a distance (m) in a geometry of ``scale`` m (the initial range): 4 from
+    0.1 m up, one more per decade below, so an error of a tenth of the range keeps three
+    significant digits (a source 1 mm away printed its errors as 0.0002 [0.0000, 0.0004])."""
+    if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
+        return 4
+    return max(4, 3 - math.floor(math.log10(scale)))
+
+
 def _p(v):
     return "–" if v is None else (f"{v:.2g}" if v >= 1e-4 else "< 1e-4")
 
@@ -591,9 +600,10 @@ def markdown(summary: dict, command: str) -> str:
              f"| divergent | final dist / initial | RMSE/√trCRLB known positions{bound_tag} "
              f"| RMSE/√trCRLB graph at truth{bound_tag} | NEES (2 ideal) | NEES test | s/run |",
              "|---|" + "---|" * (len(cps) + 9)]
+    nd = metre_decimals(summary["initial_range"])
     for s, e in per.items():
-        med = [_ci(e["median_error"][c], e["median_error_ci"][c]) for c in cps]
-        lines.append(f"| {s} | " + " | ".join(med) + f" | {_f(e['mean_error'][last])} | {_f(e['p95_error'][last])} | "
+        med = [_ci(e["median_error"][c], e["median_error_ci"][c], nd) for c in cps]
+        lines.append(f"| {s} | " + " | ".join(med) + f" | {_f(e['mean_error'][last], nd)} | {_f(e['p95_error'][last], nd)} | "
                      f"{e['divergent_runs']} | {_f(e['final_distance_ratio'], 3)} | "
                      f"{_bound_cell(e, 'crlb', summary['runs'])} | {_bound_cell(e, 'graph_bound', summary['runs'])} | "
                      f"{_f(e['nees'], 2)} | {_nees_cell(e.get('nees_test'))} | {_f(e['runtime_per_run_s'], 3)} |")
@@ -651,7 +661,7 @@ def markdown(summary: dict, command: str) -> str:
             v = q["verdict"]
             cells = [_f(pb[c]["median_ratio"], 3) for c in cps[:-1]]
             cells += [_ci(q["median_ratio"], q["median_ratio_ci"], 3), _ci(q["median_difference"],
-                      q["median_difference_ci"], 4), _ci(q["win_rate"], q["win_rate_ci"], 2),
+                      q["median_difference_ci"], nd), _ci(q["win_rate"], q["win_rate_ci"], 2),
                       _p(q["wilcoxon_p_holm"]), f"**{v}**" if v != "not significant" else v]
             st = per[s]["steps_to_accuracy"]
             cells += [f"{_steps(st[str(a)]['median'], steps)} [{_steps(st[str(a)]['ci'][0], steps)}, "
@@ -795,7 +805,8 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
              "|---|" + "---|" * (2 * len(seeds) + 1)]
     for name in [n for n in first["strategies"] if all(n in x["strategies"] for x in summaries)]:
         med = [x["strategies"][name]["median_error"][last] for x in summaries]
-        cells = [_ci(m, x["strategies"][name]["median_error_ci"][last]) for m, x in zip(med, summaries)]
+        cells = [_ci(m, x["strategies"][name]["median_error_ci"][last], metre_decimals(x["initial_range"]))
+                 for m, x in zip(med, summaries)]
         ok = [m for m in med if m]
         cells.append(_f(max(ok) / min(ok), 2) if len(ok) == len(med) else "–")
         for x in summaries:

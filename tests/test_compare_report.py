@@ -17,7 +17,7 @@ import pytest
 from robustloc.cli import main as cli_main
 from robustloc.errors import ConfigError
 from robustloc.sim.compare import compare
-from robustloc.sim.report import MIN_SHAPE_PATH, claims, paired_block, thirty_percent_line
+from robustloc.sim.report import MIN_SHAPE_PATH, claims, metre_decimals, paired_block, thirty_percent_line
 from robustloc.scenario_files import NUMERIC_KEYS, TRUTH_KEYS, load_mission
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.stats import chi2_even_quantile
@@ -626,3 +626,24 @@ def test_the_cramer_rao_columns_are_called_bounds_only_for_gaussian_bearing_nois
     assert ("**Gaussian-equivalent, not bounds**" in md) == (kind != "bound")
     assert noise != "student-t" or "(ν+1)ν/((ν+3)(ν−2))" in md
     assert noise != "gaussian" or "the bearing errors are Gaussian" in md
+
+
+def test_errors_of_a_millimetre_geometry_keep_their_significant_digits(tmp_path):
+    """A source 1 mm away: summary.md printed its errors with 4 decimals (0.0002 [0.0000,
+    0.0004]), losing what the runs measured; the metres now take the decimals of the initial
+    range, and each printed error is summary.json's to three significant digits."""
+    scenario = tmp_path / "near.toml"
+    scenario.write_text('name = "near"\nsource = [0.0, 0.001]\n')
+    res = compare(str(scenario), runs=2, steps=12, strategies="identification-d,posterior-d", out=tmp_path / "o",
+                  figures=False)
+    md = (tmp_path / "o" / "summary.md").read_text()
+    for name, e in res.summary["strategies"].items():
+        row = next(line for line in md.splitlines() if line.startswith(f"| {name} | "))
+        printed = [float(x) for x in re.findall(r"\d+\.\d+", row.split(" | ")[1])]   # median err @4 [CI]
+        want = [e["median_error"]["4"], *e["median_error_ci"]["4"]]
+        assert printed == pytest.approx(want, rel=5e-3), (row, want)
+    diff = res.summary["strategies"]["posterior-d"]["paired"]["12"]["median_difference"]
+    row = next(line for line in md.splitlines() if line.startswith("| posterior-d | ") and "not significant" in line)
+    assert float(row.split(" | ")[4].split(" ")[0]) == pytest.approx(diff, rel=5e-3, abs=5e-7)
+    # the paper's geometry keeps its 4 decimals
+    assert metre_decimals(1.0) == metre_decimals(0.3) == 4 and metre_decimals(1e-3) == 6

@@ -82,3 +82,19 @@ def test_a_demo_whose_rover_fails_ends_at_once_naming_it(tmp_path, monkeypatch):
         run_demo_mission(DemoOptions(out=tmp_path / "demo", steps=120, criterion="adaptive-d", quiet=True,
                                      timeout=120.0))
     assert time.monotonic() - t0 < 60
+
+
+def test_the_demo_table_prints_a_millimetre_geometry_in_its_significant_digits():
+    """A source 1 mm from the start: the table's metres take the decimals of the range
+    (it printed the estimate (-0.0000, 0.0007), the error 0.0003 m)."""
+    from robustloc.demo import DemoResult
+
+    r = DemoResult(completed=True, steps=40, estimate=(-1.234e-5, 7.0456e-4), source=(0.0, 0.001), error=2.98e-4,
+                   sigma_axes=(3.1e-4, 1.2e-4), wall_s=3.0, criterion="posterior-d", journal="j.db", bearings=41,
+                   observable=True, initial_range=0.001)
+    table = r.table()
+    assert "(-0.000012, 0.000705) m" in table and "0.000298 m" in table and "0.000310 m x 0.000120 m" in table
+    paper = DemoResult(completed=True, steps=120, estimate=(0.018, 0.9913), source=(0.0, 1.0), error=0.0199,
+                       sigma_axes=None, wall_s=1.9, criterion="posterior-d", journal="j.db", bearings=121,
+                       initial_range=1.0)
+    assert "(0.0180, 0.9913) m" in paper.table() and "0.0199 m" in paper.table()
