@@ -263,7 +263,7 @@ def test_sitl_rebooted_by_a_gcs_mid_mission_is_taken_out_and_left_disarmed(tmp_p
             counters = dict(svc.core.counters)
             # the first thing said of the vehicle after the reboot is the reboot, not its boot-time
             # MANUAL (disarmed) taken for an operator's
-            said = [r["reason"] for r in svc.core.rejections if r["key"] == "vehicle" and r not in before]
+            said = [r.reason for r in svc.core.rejections if r.key == "vehicle" and r not in before]
             assert said and said[0].startswith("vehicle 1 rebooted (its clock went back"), said
     finally:
         if gcs is not None:
@@ -328,7 +328,7 @@ def test_a_boot_time_heartbeat_before_the_new_clocks_telemetry_is_the_reboots_no
         assert rig.core.mission == "stopped"
         assert rig.sent_to(1)[n:] == []              # no GUIDED, no arm, no HOLD
         assert rig.core.counters.get("vehicle.paused_by_operator", 0) == 0
-        said = [r["reason"] for r in rig.core.rejections if r["key"] == "vehicle"]
+        said = [r.reason for r in rig.core.rejections if r.key == "vehicle"]
         assert said[0].startswith("vehicle 1 rebooted (its clock went back"), said
     finally:
         rig.journal.close()

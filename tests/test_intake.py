@@ -429,7 +429,7 @@ def test_a_bearing_stamped_in_a_gap_of_the_telemetry_is_refused_not_put_on_the_p
         core.handle_bearing_payload(1, _b(4.0, 0.7, 3), 10.7)    # in the gap, come after it
         core.flush(10.7)
         assert core.counters["bearing.in_telemetry_gap"] == 2 and core.counters["rejected.bearing"] == 2
-        reason = core.rejections[-1]["reason"]
+        reason = core.rejections[-1].reason
         assert "timestamp 4.000 s falls in a 5.0 s gap of its telemetry (1.500 s to 6.500 s" in reason, reason
         rows = [(e.payload["seq"], e.payload["time"]) for e in journal.events(("bearing",))]
         assert rows == [(1, 1.55)], rows
