@@ -38,6 +38,9 @@ from robustloc.signals import restore_signals, stop_on_signals
 log = logging.getLogger(__name__)
 
 WAIT_REPORT = 5.0   # s between "waiting for the heartbeat of ..." lines while a vehicle is not heard
+#: a restore's EXTEND_TIMEOUT_USEC, in the restore's report intervals: how long a replay may
+#: go without a report (one event that long) before systemd takes it for hung
+RESTORE_EXTEND = 6
 
 
 def add_common(p: argparse.ArgumentParser, max_steps_help: str = "steps per vehicle (0 = unlimited)") -> None:
@@ -134,7 +137,8 @@ def run_serve(args: argparse.Namespace) -> int:
         print(to_toml(config), end="")
         return 0
     view = view_from_args(args)
-    svc = Service(config, tlog_dir=args.tlog_dir)   # checks everything before the view binds its port
+    # checks everything before the view binds its port
+    svc = Service(config, tlog_dir=args.tlog_dir, restore_progress=_restore_progress)
     stop, old = _stop_on_signals()
     try:
         if view is not None:
@@ -184,6 +188,13 @@ def run_serve(args: argparse.Namespace) -> int:
         _restore_signals(old)
     print("robustloc serve: stopped cleanly", flush=True)
     return 0
+
+
+def _restore_progress(done: int, total: int, within: float) -> None:
+    """While start() replays the journal (before READY=1): more start-up time from systemd
+    at each report, so a slow restore is never killed for TimeoutStartSec and a stuck one,
+    which stops reporting, still is."""
+    sdnotify.extend_timeout(RESTORE_EXTEND * within, f"restoring the journal: {done} of {total} events")
 
 
 def with_readable_scenario(config: ServiceConfig) -> ServiceConfig:

@@ -39,7 +39,7 @@ from robustloc.service.heap import TRIM_EVERY, trim_heap
 from robustloc.service.history import spill_beside
 from robustloc.service.intake import BearingIntake
 from robustloc.service.journal import Journal
-from robustloc.service.recovery import Recovery, apply_event, estimator_config, journaled_plan
+from robustloc.service.recovery import ProgressHook, Recovery, apply_event, estimator_config, journaled_plan
 from robustloc.service.vehicles import ATTITUDE_WALL_GRACE, Control, Link, M, Mission, Phase, VehicleControl, VehicleState
 
 log = logging.getLogger(__name__)
@@ -85,11 +85,14 @@ def shown_candidates(dec: Decision, n: int) -> dict[str, tuple]:
 
 
 class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
-    """Single-threaded service logic (see module docstring)."""
+    """Single-threaded service logic (see module docstring). A journal that holds a mission
+    is restored from here (:meth:`Recovery._restore`); ``restore_progress`` is told how far
+    that has got (:class:`~robustloc.service.recovery.RestoreProgress`)."""
 
     def __init__(self, config: ServiceConfig, journal: Journal, outputs: Outputs,
-                 clock=time.monotonic) -> None:
+                 clock=time.monotonic, restore_progress: ProgressHook | None = None) -> None:
         self.config = config
+        self.restore_progress = restore_progress
         self.journal = journal
         self.out = outputs
         self.clock = clock

@@ -55,6 +55,7 @@ from robustloc.service.journal import (
     check_single_writer,
     make_dir,
 )
+from robustloc.service.recovery import ProgressHook
 from robustloc.service.vehicles import Link
 
 log = logging.getLogger(__name__)
@@ -160,11 +161,13 @@ class _ZenohOutputs:
 class Service:
     """robustloc's daemon (see module docstring). ``session``: reuse an open Zenoh
     session (tests, the demo); otherwise one is opened from the config. ``tlog_dir``:
-    record each vehicle's MAVLink traffic, both ways, to ``<tlog_dir>/vehicle-<id>.tlog``."""
+    record each vehicle's MAVLink traffic, both ways, to ``<tlog_dir>/vehicle-<id>.tlog``.
+    ``restore_progress``: told how far start()'s restore of the journal has got (ServiceCore)."""
 
     def __init__(self, config: ServiceConfig, session: zenoh.Session | None = None,
-                 tlog_dir: str | Path | None = None) -> None:
+                 tlog_dir: str | Path | None = None, restore_progress: ProgressHook | None = None) -> None:
         self.config = config
+        self.restore_progress = restore_progress
         self.tlog_dir = None if tlog_dir is None else Path(tlog_dir)
         self._tlogs: list[TlogWriter] = []
         self._own_session = session is None
@@ -267,7 +270,8 @@ class Service:
                     link.add_frame_tap(self._tlogs[-1].write)
             for topic in PUBLISHED:
                 self._declare_published(topic)
-            self.core = ServiceCore(self.config, self.journal, _ZenohOutputs(self))
+            self.core = ServiceCore(self.config, self.journal, _ZenohOutputs(self),
+                                    restore_progress=self.restore_progress)
             self.core.heard = self._heard
             self.core.behind_until = self.behind_until
             self.core.counter_sources.append(self._link_counters)

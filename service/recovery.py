@@ -18,6 +18,8 @@ names each setting it decided otherwise (docs/configuration.md).
 from __future__ import annotations
 
 import logging
+import time
+from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
 
@@ -35,6 +37,14 @@ log = logging.getLogger(__name__)
 
 #: runtime settings that shape only what a live view is shown: a restart's own, not the journal's
 VIEW_KEYS = ("plan_candidates",)
+#: s between two calls of a restore's progress hook (:class:`RestoreProgress`)
+RESTORE_REPORT_INTERVAL = 5.0
+#: s between two of a restore's progress lines in the log (INFO)
+RESTORE_LOG_INTERVAL = 10.0
+
+#: ``hook(done, total, within)``: ``done`` of the journal's ``total`` events replayed, the
+#: next call within about ``within`` s while the replay goes on
+ProgressHook = Callable[[int, int, float], None]
 
 
 def journaled_plan(plan: Plan) -> dict[str, Any]:
@@ -188,6 +198,38 @@ def replay_timed(events, config: ServiceConfig):
 
 
 
+class RestoreProgress:
+    """How far a restore has got, for whoever waits on it: ``hook(done, total, within)``
+    (:data:`ProgressHook`) at once, then every RESTORE_REPORT_INTERVAL s while events are
+    replayed, and at the end (:meth:`finished`); a line at INFO every RESTORE_LOG_INTERVAL s.
+    A replay stuck in one event calls nothing until it moves on."""
+
+    def __init__(self, hook: ProgressHook | None, total: int, path: Any) -> None:
+        self.hook, self.total, self.path = hook, total, path
+        self.started = time.monotonic()
+        self._next_report = self.started          # the first call comes at once
+        self._next_log = self.started + RESTORE_LOG_INTERVAL
+
+    def __call__(self, done: int) -> None:
+        """``done`` events replayed so far (called before each; a clock read unless a report is due)."""
+        now = time.monotonic()
+        if now >= self._next_report:
+            self._next_report = now + RESTORE_REPORT_INTERVAL
+            if self.hook is not None:
+                self.hook(done, self.total, RESTORE_REPORT_INTERVAL)
+        if now >= self._next_log:
+            self._next_log = now + RESTORE_LOG_INTERVAL
+            log.info("restoring the journal %s: %d of %d events, %.0f s so far", self.path, done, self.total,
+                     now - self.started)
+
+    def finished(self, done: int) -> None:
+        if self.hook is not None:
+            self.hook(done, self.total, RESTORE_REPORT_INTERVAL)
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.started
+
+
 class Recovery:
     """Restore and replan (mixed into ServiceCore; uses its journal, estimator, vehicles,
     config, mission state and :meth:`ServiceCore._decide`)."""
@@ -206,6 +248,8 @@ class Recovery:
             return
         # the journal is read as it is replayed, a page at a time (never held whole): first
         # the checks that may refuse the restart before anything is built, then the replay
+        progress = RestoreProgress(self.restore_progress, self.journal.count(), self.journal.path)
+        progress(0)
         self.joined = _check_vehicle_set(self.journal.events(("vehicle", "bearing")), asked.vehicles,
                                          self.journal.path)
         self._build_from(journaled_estimator_config(self.journal.events(("config",)), asked,
@@ -216,6 +260,7 @@ class Recovery:
         completed: list[VehicleState] = []       # ... and those the last update completed
         last_plans: dict[int, dict[str, Any]] = {}   # vehicle -> its last journaled plan
         for ev in self.journal.events():
+            progress(self.restored_events)   # the events replayed before this one
             self.restored_events += 1
             p = ev.payload
             if ev.kind == "config":
@@ -285,6 +330,7 @@ class Recovery:
                     vs.steps += 1
                     vs.phase, vs.target, vs.plan_time = Phase.IDLE, None, None
                     completing.append(vs)
+        progress.finished(self.restored_events)
         for v, p in last_plans.items():
             self.last_plan[v] = Plan.from_dict(p)
         for vs in self.vehicles.values():
@@ -304,8 +350,8 @@ class Recovery:
             log.info("restore: the journal's %s %s overrides %s", key, now, was)
         self.journal.append("config", {"config": self.config.runtime_dict(), "reason": "restart",
                                        "estimator": self.config.estimator_dict()})
-        log.info("restored from journal %s: %d events, %d bearings, mission %s", self.journal.path,
-                 self.restored_events, len(self.est.bearings), self.mission)
+        log.info("restored from journal %s: %d events, %d bearings, mission %s, in %.1f s", self.journal.path,
+                 self.restored_events, len(self.est.bearings), self.mission, progress.elapsed())
 
     def _restore_link(self, vs: VehicleState, p: dict[str, Any]) -> None:
         """A journaled link fact of ``vs`` (:meth:`VehicleControl._link_fact`): ``ready`` (the

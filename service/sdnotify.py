@@ -3,7 +3,8 @@
 Under a unit with ``Type=notify``, systemd passes ``$NOTIFY_SOCKET`` (a datagram socket,
 a path or an abstract name starting with ``@``) and, with ``WatchdogSec=``,
 ``$WATCHDOG_USEC``. :func:`notify` sends one state such as ``"READY=1"``; outside
-systemd (no ``$NOTIFY_SOCKET``) it does nothing.
+systemd (no ``$NOTIFY_SOCKET``) it does nothing. :func:`extend_timeout` asks for more time
+before ``READY=1`` (systemd 236 and later).
 """
 
 from __future__ import annotations
@@ -31,6 +32,14 @@ def notify(state: str, env: Mapping[str, str] | None = None) -> bool:
         log.warning("sd_notify %r to %s failed: %s", state.split("\n")[0], env.get("NOTIFY_SOCKET"), exc)
         return False
     return True
+
+
+def extend_timeout(seconds: float, status: str, env: Mapping[str, str] | None = None) -> bool:
+    """``EXTEND_TIMEOUT_USEC`` with ``STATUS=status``: the timeout of the phase the unit is in
+    (start-up here: ``TimeoutStartSec``) does not end within ``seconds`` of systemd's receipt
+    of this message; it only ever lengthens, and lapses unless sent again within ``seconds``.
+    The first must arrive before ``TimeoutStartSec`` runs out; true if sent."""
+    return notify(f"EXTEND_TIMEOUT_USEC={round(seconds * 1e6)}\nSTATUS={status}", env)
 
 
 def watchdog_interval(env: Mapping[str, str] | None = None) -> float | None:

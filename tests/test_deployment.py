@@ -1,6 +1,6 @@
 """The deployment kit: the sample service.toml is `serve --print-config` and loads back,
-the systemd unit verifies, `serve` speaks sd_notify, a built wheel ships every example,
-and one distribution provides cv2."""
+the systemd unit verifies, `serve` speaks sd_notify (a long restore asks for more start-up
+time as it goes), a built wheel ships every example, and one distribution provides cv2."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 import zipfile
 from pathlib import Path
 
@@ -21,6 +22,10 @@ import robustloc
 from robustloc.cli import main
 from robustloc.service.config import ServiceConfig, load_config, setting_names
 from robustloc.service.daemon import zenoh_settings
+from robustloc.service.journal import Journal, open_existing
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from step import Rover  # the in-process rover of benchmarks/step.py
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "service" / "examples"
@@ -93,6 +98,66 @@ def test_serve_tells_systemd_ready_watchdog_and_stopping(tmp_path):
         finally:
             if proc.poll() is None:
                 proc.kill()
+
+
+#: `robustloc -v serve ...` with the restore's report and log intervals made short (the
+#: journal of a test restores in seconds, a mission's in minutes)
+SHORT_REPORTS = ("import sys; from robustloc.service import recovery; recovery.RESTORE_REPORT_INTERVAL = {0}; "
+                 "recovery.RESTORE_LOG_INTERVAL = {0}; from robustloc.cli import main; sys.exit(main(sys.argv[1:]))")
+
+
+def test_a_long_restore_extends_the_start_timeout_as_it_goes_until_ready(tmp_path):
+    from robustloc.service.cli import RESTORE_EXTEND
+
+    interval, steps = 0.3, 800
+    with Journal(tmp_path / "j.db") as journal:   # a mission of 800 steps, as the service journaled it
+        rover = Rover(journal, "posterior-d", ServiceConfig().lag)
+        for _ in range(steps):
+            rover.step()
+    with open_existing(tmp_path / "j.db") as reader:
+        total = reader.count()
+    path = tmp_path / "notify"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+        sock.bind(str(path))
+        sock.settimeout(120)
+        env = dict(os.environ, NOTIFY_SOCKET=str(path), WATCHDOG_USEC="400000", PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen([sys.executable, "-c", SHORT_REPORTS.format(interval), "-v", "serve", "--journal",
+                                 str(tmp_path / "j.db"), "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
+                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            extends = []   # (monotonic s received, s granted, events done)
+            while not (msg := sock.recv(4096).decode()).startswith("READY=1"):
+                received = time.monotonic()
+                head, status = msg.split("\n")   # nothing else (no WATCHDOG=1) before READY=1
+                assert head.startswith("EXTEND_TIMEOUT_USEC=") and status.startswith("STATUS=restoring the journal: ")
+                done, of, n, events = status.removeprefix("STATUS=restoring the journal: ").split(" ")
+                assert (of, int(n), events) == ("of", total, "events"), status
+                extends.append((received, int(head.removeprefix("EXTEND_TIMEOUT_USEC=")) / 1e6, int(done)))
+            ready = time.monotonic()
+            assert "STATUS=serving vehicles [1]" in msg
+            assert len(extends) >= 3, extends   # the start, the replay's own reports, its end
+            assert all(granted == pytest.approx(RESTORE_EXTEND * interval, abs=1e-6) for _t, granted, _d in extends)
+            done = [d for _t, _g, d in extends]
+            assert done[0] == 0 and done[-1] == total and done == sorted(done) and len(set(done)) > 2, done
+            # each report came before the time the one before granted ran out, and READY=1 too
+            arrived = [t for t, _g, _d in extends] + [ready]
+            for (t, granted, _d), after in zip(extends, arrived[1:]):
+                assert after < t + granted, (after - t, granted)
+            assert sock.recv(4096) == b"WATCHDOG=1"   # the watchdog's pings only once ready
+            proc.send_signal(signal.SIGTERM)
+            while (msg := sock.recv(4096).decode()) == "WATCHDOG=1":
+                pass
+            assert msg == "STOPPING=1"
+            assert proc.wait(timeout=60) == 0
+            err = proc.stderr.read()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    # and the same progress in the log, for whoever runs it without systemd
+    lines = [line for line in err.splitlines() if "restoring the journal" in line]
+    assert lines and all(f" of {total} events, " in line for line in lines), err[-2000:]
+    assert f"restored from journal {tmp_path / 'j.db'}: {total} events" in err
 
 
 @pytest.mark.slow

@@ -11,9 +11,11 @@ bit (the smoother's own state, which no query shows, is the same too).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sqlite3
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +26,7 @@ from step import Recorder, Rover  # the in-process rover of benchmarks/step.py
 
 from robustloc.graphs.keys import SOURCE_KEY
 from robustloc.service import journal as journal_module
+from robustloc.service import recovery
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.journal import Journal, open_existing
@@ -124,3 +127,48 @@ def test_a_restore_reads_the_journal_in_pages_and_counts_every_event(crashed, mo
         assert core.restored_events == len(every)
         assert max(sizes) == 97 and sum(sizes) >= len(every)
         assert [(e.seq, e.kind, e.payload) for e in journal.events()][:len(every)] == every
+
+
+def test_a_restore_reports_every_event_it_replays_and_nothing_while_one_is_stuck(crashed, monkeypatch):
+    """The progress hook (systemd's EXTEND_TIMEOUT_USEC in `serve`) counts the journal's
+    events as they are replayed, and is silent while the replay is stuck in one."""
+    _live, path = crashed
+    copy = path.with_name("reported.db")
+    with sqlite3.connect(path) as a, sqlite3.connect(copy) as b:
+        a.backup(b)
+    config = ServiceConfig(vehicles=(1,), journal=str(copy), criterion="posterior-d", max_steps=0)
+    monkeypatch.setattr(recovery, "RESTORE_REPORT_INTERVAL", 0.0)   # a call at every event
+    calls: list[tuple[int, int, float]] = []
+    with Journal(copy) as journal:
+        total = journal.count()
+        core = ServiceCore(config, journal, Recorder(), clock=lambda: 1e6, restore_progress=lambda *a: calls.append(a))
+        assert core.restored_events == total
+    assert calls == [(0, total, 0.0)] + [(k, total, 0.0) for k in range(total + 1)]
+
+    # one update that takes 1 s: no call meanwhile, at a report interval of 0.05 s
+    monkeypatch.setattr(recovery, "RESTORE_REPORT_INTERVAL", 0.05)
+    updates, stuck = 0, None
+
+    def slow(est, ev):
+        nonlocal updates, stuck
+        if ev.kind == "update":
+            updates += 1
+            if updates == 100:
+                stuck = ev.seq
+                time.sleep(1.0)
+        return apply_event(est, ev)
+
+    monkeypatch.setattr(recovery, "apply_event", slow)
+    at: list[tuple[float, int]] = []
+    again = path.with_name("stuck.db")
+    with sqlite3.connect(path) as a, sqlite3.connect(again) as b:
+        a.backup(b)
+    with Journal(again) as journal:
+        ServiceCore(dataclasses.replace(config, journal=str(again)), journal, Recorder(), clock=lambda: 1e6,
+                    restore_progress=lambda done, _total, _within: at.append((time.monotonic(), done)))
+    with open_existing(again) as r:
+        ordinal = [e.seq for e in r.events()].index(stuck) + 1   # the stuck update is the ordinal-th event
+    gaps = [(b[0] - a[0], a[1], b[1]) for a, b in zip(at, at[1:])]
+    longest, done_before, done_after = max(gaps)
+    assert longest >= 1.0 and done_before < ordinal <= done_after, gaps   # silent for the stuck update's second
+    assert at[-1][1] == total
