@@ -195,6 +195,8 @@ def _restore_progress(done: int, total: int, within: float) -> None:
     at each report, so a slow restore is never killed for TimeoutStartSec and a stuck one,
     which stops reporting, still is."""
     sdnotify.extend_timeout(RESTORE_EXTEND * within, f"restoring the journal: {done} of {total} events")
+    if 0 < done < total:   # a restore that lasts past its first report: the operator sees it go on
+        print(f"robustloc serve: restoring the journal: {done} of {total} events", file=sys.stderr, flush=True)
 
 
 def with_readable_scenario(config: ServiceConfig) -> ServiceConfig:

@@ -154,8 +154,10 @@ def test_a_long_restore_extends_the_start_timeout_as_it_goes_until_ready(tmp_pat
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    # and the same progress in the log, for whoever runs it without systemd
-    lines = [line for line in err.splitlines() if "restoring the journal" in line]
+    # and the same progress on stderr and in the log, for whoever runs it without systemd
+    printed = [line for line in err.splitlines() if line.startswith("robustloc serve: restoring the journal: ")]
+    assert printed and all(line.endswith(f" of {total} events") for line in printed), err[-2000:]
+    lines = [line for line in err.splitlines() if "restoring the journal" in line and line not in printed]
     assert lines and all(f" of {total} events, " in line for line in lines), err[-2000:]
     assert f"restored from journal {tmp_path / 'j.db'}: {total} events" in err
 
