@@ -270,12 +270,15 @@ class BearingIntake:
     def _refuse_in_gap(self, vs: VehicleState, b: Bearing) -> bool:
         """Refuse ``b`` when its time falls in a gap of the vehicle's telemetry: the sample
         before it is older than a telemetry period (+ HOLD_LEAD: :func:`_reach`, what a bearing
-        may lead the sample it goes onto by), a later one has come, and the vehicle moved in
-        between. The samples of the gap were lost on the way (a stall past Zenoh's lease
-        through a bridge that caches nothing) and never come, so its pose is not known: on
-        the sample before the gap it would sit where the vehicle was, not where it took it.
-        Counted (``bearing.in_telemetry_gap``), said on diagnostics and by health."""
-        gap = vs.telemetry_gap(b.time, _reach(vs), MIN_MOVE * max(self._step(), 1e-9))
+        may lead the sample it goes onto by), a later one has come, and the vehicle moved
+        farther than its arrival tolerance in between. The samples of the gap were lost on
+        the way (a stall past Zenoh's lease through a bridge that caches nothing) and never
+        come, so its pose is not known: on the sample before the gap it would sit where the
+        vehicle was, not where it took it. Within the tolerance it is where the service holds
+        it to be at a target (a parked rover's EKF jitter, a sample lost on a radio link): the
+        bearing is placed as usual. Counted (``bearing.in_telemetry_gap``), said on
+        diagnostics and by health."""
+        gap = vs.telemetry_gap(b.time, _reach(vs), self._tolerance())
         if gap is None:
             return False
         (t0, x0, y0), (t1, x1, y1) = gap

@@ -447,3 +447,43 @@ def test_a_bearing_stamped_in_a_gap_of_the_telemetry_is_refused_not_put_on_the_p
         assert core.counters["bearing.in_telemetry_gap"] == 2
     finally:
         journal.close()
+
+
+def test_a_parked_vehicle_keeps_its_bearings_across_a_sample_lost_on_a_radio_link(tmp_path):
+    """A rover parked at its target (EKF jitter of 3 mm, a 1 m step: a 10 cm arrival
+    tolerance), LOCAL_POSITION_NED at 4 Hz over a radio link that loses one sample: a bearing
+    stamped in the lost sample's half-second is placed on the sample before it, as any
+    other (it is where the service holds it to be), not refused, and health stays ok. The
+    same gap with a move past the tolerance refuses it."""
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=1.0)
+    journal = Journal(config.journal)
+    core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+    mav = _mav(1)
+    try:
+        def position(t: float, x: float) -> None:
+            y = 0.003 if round(4 * t) % 2 else -0.003      # jitter
+            core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), 5.0 + x, y,
+                                                                              0, 0, 0, 0)), 10.0)
+        core.handle_mavlink(1, _wire(mav, mav.heartbeat_encode(10, 3, 0, 15, 4)), 10.0)
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        for k in range(8):
+            position(1.0 + 0.25 * k, 0.0)                    # up to 2.75 s
+        position(3.25, 0.004)                                # the sample at 3.0 s lost
+        core.handle_bearing_payload(1, _b(3.2, 0.5, 1), 10.0)   # 0.45 s after the sample before it
+        core.flush(10.0)
+        assert _gap_refusals(core) == 0 and [e.payload["seq"] for e in journal.events(("bearing",))] == [1]
+        health = core.health(True)
+        assert health["status"] == "ok", health["reasons"]
+        for k in range(1, 4):
+            position(3.25 + 0.25 * k, 0.0)                   # up to 4.0 s
+        position(4.5, 0.3)                                   # 4.25 s lost, and 30 cm driven
+        core.handle_bearing_payload(1, _b(4.45, 0.6, 2), 10.0)
+        core.flush(10.0)
+        assert _gap_refusals(core) == 1 and [e.payload["seq"] for e in journal.events(("bearing",))] == [1]
+        assert core.health(True)["status"] == "degraded"
+    finally:
+        journal.close()
+
+
+def _gap_refusals(core) -> int:
+    return core.counters.get("bearing.in_telemetry_gap", 0)
