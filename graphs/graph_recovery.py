@@ -46,6 +46,8 @@ def range_unresolved(rise: float, factors: tuple[float, float]) -> str:
     if rise < 0:
         return f"range not yet resolved: chi2 falls by {-rise:.2f} {at} (the bearings fit another range better)"
     return f"range not yet resolved: chi2 rises {rise:.2f} < {ENTRY_CHI2:g} {at}"
+
+
 def gtsam_error(exc: RuntimeError, what: str = "GTSAM") -> EstimationError:
     """GTSAM's RuntimeError as an EstimationError: its first line, the variable it names
     (``source``, ``pose v1#12``) and whether it called the linear system indeterminate."""
