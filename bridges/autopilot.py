@@ -18,6 +18,7 @@ Telemetry: :class:`Heartbeat`, :class:`LocalPosition`, :class:`Attitude`,
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -137,6 +138,7 @@ class LocalPosition:
 @dataclass(frozen=True)
 class Attitude:
     yaw: float   # rad, from +x (north) toward +y (east)
+    time: float = math.nan   # s since the autopilot's boot (time_boot_ms)
 
 
 #: commands that take a vehicle somewhere or change who drives it (mode, arming, a new
@@ -281,7 +283,7 @@ def decode(msg: Any) -> Telemetry | None:
     if kind == "LOCAL_POSITION_NED":
         return LocalPosition(msg.time_boot_ms / 1000.0, float(msg.x), float(msg.y))
     if kind == "ATTITUDE":
-        return Attitude(float(msg.yaw))
+        return Attitude(float(msg.yaw), msg.time_boot_ms / 1000.0)
     if kind == "COMMAND_ACK":
         return CommandAck(int(msg.command), int(msg.result), int(getattr(msg, "target_system", 0) or 0))
     if kind == "SYSTEM_TIME":

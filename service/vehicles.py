@@ -91,6 +91,9 @@ MAX_COORDINATE = 1e7    # m: |x|, |y| of LOCAL_POSITION_NED beyond this are impl
 MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (while the link is up)
 REBOOT_CONFIRM = 2.0    # s wall of telemetry only behind the newest sample before it counts as a reboot
 REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered burst is neither)
+#: s an ATTITUDE's time may lag the newest position before it counts as a sample behind it (the
+#: two messages are sent apart; a reboot restarts the clock from 0)
+ATTITUDE_CLOCK_BACK = 1.0
 #: s wall a change that looks like a boot (disarmed, out of GUIDED) waits for a telemetry sample
 #: to tell a reboot from a ground station's (or two of the vehicle's telemetry periods if longer)
 BOOT_LIKE_WAIT = 1.0
@@ -471,6 +474,11 @@ class VehicleControl:
         elif isinstance(tm, LocalPosition):
             self._on_position(vs, tm, now)
         elif isinstance(tm, Attitude):
+            if vs.link != Link.REBOOTED and tm.time < vs.newest_time - ATTITUDE_CLOCK_BACK:
+                # its clock far behind its position's: ArduPilot sends ATTITUDE from its boot, but
+                # LOCAL_POSITION_NED only once its EKF has an origin, so a reboot shows here first
+                self.counters["mavlink.attitude_clock_back"] += 1
+                self._clock_back(vs, tm.time, now)
             if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:
                 vs.yaw = tm.yaw
                 vs.attitude_seen = True

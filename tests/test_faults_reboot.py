@@ -334,6 +334,35 @@ def test_a_boot_time_heartbeat_before_the_new_clocks_telemetry_is_the_reboots_no
         rig.journal.close()
 
 
+def test_a_reboot_seen_first_in_attitude_is_the_reboots_not_an_operators(tmp_path):
+    """ArduPilot sends ATTITUDE from its boot but LOCAL_POSITION_NED only once its EKF has an
+    origin, seconds later: the boot's heartbeat (MANUAL, disarmed) and ATTITUDE on a clock from
+    0 are the reboot, before any position comes (no operator's pause, nothing sent)."""
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        for _ in range(5):
+            rig.step(1)
+        n = len(rig.sent_to(1))
+        rig.now += 2.0                      # silent while it boots
+        rig.t_ms[1] = 0
+        vs = rig.core.vehicles[1]
+        for k in range(20):                 # 5 s: heartbeat 1 Hz, ATTITUDE 4 Hz, no position yet
+            if k % 4 == 0:
+                rig.heartbeat(1, MANUAL, armed=False)
+            rig.msg(1, rig.mav[1].attitude_encode(rig.t_ms[1], 0, 0, 0.0, 0, 0, 0))
+            rig.t_ms[1] += 250
+            rig.now += 0.25
+            rig.core.tick(rig.now)
+        assert vs.link == "rebooted" and vs.control == "service" and vs.boot_like is None
+        assert rig.sent_to(1)[n:] == []
+        assert rig.core.counters.get("vehicle.paused_by_operator", 0) == 0
+        assert rig.core.counters["mavlink.attitude_clock_back"] >= 3
+        said = [r.reason for r in rig.core.rejections if r.key == "vehicle"]
+        assert said[0].startswith("vehicle 1 rebooted (its clock went back"), said
+    finally:
+        rig.journal.close()
+
+
 def test_an_operators_disarm_out_of_guided_that_looks_like_a_boot_still_pauses_the_vehicle(tmp_path):
     """A ground station's MANUAL and disarm seen in one heartbeat after a silence (a link that
     faded a moment) look like a boot: the vehicle is its operator's at the next telemetry
