@@ -113,6 +113,8 @@ def station_command(station, command: int, *params: float) -> None:
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
     args = list(params) + [0.0] * (7 - len(params))
+    while station.recv_match(type="COMMAND_ACK", blocking=False) is not None:
+        pass   # an earlier command's late acks (of a retry) are not this one's
     for _ in range(5):
         station.mav.command_long_send(1, 1, command, 0, *args)
         ack = station.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)

@@ -75,8 +75,10 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
     if shallow:
         monkeypatch.setattr(daemon, "MAX_QUEUE", SHALLOW)
     pair = open_pair()
+    # the default heartbeat_timeout (3 s): the SITL beats at 1 Hz, and on a loaded machine two
+    # of its heartbeats may arrive up to 3 s apart (asserted below) with nothing holding them
     config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
-                           heartbeat_timeout=1.5)
+                           heartbeat_timeout=3.0)
     sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=False), session=pair.b)
     behind_targets: list[bool] = []
     try:

@@ -301,7 +301,10 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
             rig.proxy.cut()
             assert wait_until(lambda: vs.link == "lost", 25)
             station_command(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
-            station_command(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+            # GUIDED again, until the rover is in it (a retried MANUAL's late ack may pass for it)
+            assert wait_until(lambda: (station_command(station, mavlink2.MAV_CMD_DO_SET_MODE,
+                                                       mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED),
+                                       wait_until(lambda: rig.sitl.state().mode == GUIDED, 2))[1], 20)
             rover = rig.sitl.state()
             assert rover.mode == GUIDED and rover.armed
             sent = len(rig.targets)
