@@ -152,6 +152,8 @@ class ServiceApi:
             done = self._done_over_budget()   # lowered to the steps done, or below: no further step
             if done is None:
                 self.journal.append_many([event])
+                # raised: a vehicle done for want of steps drives again, as a restart would find it
+                self._under_budget_again(self.clock())
             else:   # the change and the completion it causes in one transaction
                 self._set_mission(Mission.COMPLETED, done, also=[event])
         self.counters["config.changes"] += 1

@@ -822,15 +822,22 @@ class VehicleControl:
                 self._register_and_release(vs, now)
             elif t - vs.first_position[0] >= ATTITUDE_GRACE:
                 self._register_without_heading(vs, now)
-        if vs.phase == Phase.MOVING and vs.target is not None:
-            if math.hypot(x - vs.target[0], y - vs.target[1]) <= self._tolerance():
-                # at the target: after a restart the bearing may predate this sample, so any
-                # bearing after the plan was made completes the step
-                arrival = t if vs.plan_time is None else min(t, vs.plan_time + 1e-3)
-                vs.phase, vs.arrival_time, vs.arrival_wall = Phase.AWAITING_BEARING, arrival, now
-                vs.plan_time = None
+        self._check_arrival(vs, now)
         self._retry_withheld(vs, now)
         self._release_held(vs, now)
+
+    def _check_arrival(self, vs: VehicleState, now: float) -> None:
+        """A moving vehicle whose newest telemetry sample is within ``arrival_tolerance`` of its
+        target has arrived: it awaits the bearing that completes its step."""
+        if vs.phase != Phase.MOVING or vs.target is None or not vs.telemetry:
+            return
+        t, x, y = vs.telemetry[-1]
+        if math.hypot(x - vs.target[0], y - vs.target[1]) <= self._tolerance():
+            # at the target: after a restart the bearing may predate this sample, so any
+            # bearing after the plan was made completes the step
+            arrival = t if vs.plan_time is None else min(t, vs.plan_time + 1e-3)
+            vs.phase, vs.arrival_time, vs.arrival_wall = Phase.AWAITING_BEARING, arrival, now
+            vs.plan_time = None
 
     def _judge_boot_like(self, vs: VehicleState, now: float | None = None) -> None:
         """Judge a change that looked like a boot (:attr:`VehicleState.boot_like`): with
@@ -1038,6 +1045,34 @@ class VehicleControl:
         below = any(steps[vs.vehicle] > n for vs in over)
         return (f"step budget lowered to {n} steps per vehicle, {'below' if below else 'at'} the steps done ({done})"
                 + (f" (vehicles {out} rebooted and left)" if out else ""))
+
+    def _under_budget_again(self, now: float) -> list[int]:
+        """After ``max_steps`` was raised (or made 0, no budget) in a mission that is not over:
+        each vehicle done for want of steps, with fewer done than the new budget, takes part
+        again as a restart on the journal finds it (:meth:`Recovery._restore`): a step whose
+        bearing is staged is completing (the coming update counts it), the move a lowered
+        budget left unfinished goes on (arrived, or its target sent again), otherwise it is
+        planned. Only while the mission runs, and only a vehicle the service drives, is
+        commanded (:meth:`_resume_vehicle`); an operator's stays the operator's, a paused or
+        stopped mission's goes on at its ``resume`` or ``start``. Returns the vehicles."""
+        n = self.config.max_steps
+        if self.mission not in (Mission.RUNNING, Mission.PAUSED, Mission.STOPPED):
+            return []
+        staged = {v for kind, v, ev in self._staged if kind == "bearing" and ev["completes_step"]}
+        again = [vs for vs in self.vehicles.values()
+                 if vs.phase == Phase.DONE and (not n or vs.steps + (vs.vehicle in staged) < n)]
+        for vs in again:
+            if vs.vehicle in staged:
+                vs.phase = Phase.COMPLETING
+            elif vs.target is not None:
+                vs.phase, vs.resends = Phase.MOVING, 0
+                self._check_arrival(vs, now)
+            else:
+                vs.phase = Phase.IDLE
+            log.info("vehicle %d: step budget raised to %s: %s again", vs.vehicle, n or "none", vs.phase)
+            if vs.link == Link.READY and self.mission == Mission.RUNNING:
+                self._resume_vehicle(vs, now)
+        return [vs.vehicle for vs in again]
 
     def _check_completion(self) -> None:
         phases = [o.phase for o in self.vehicles.values()]

@@ -1,7 +1,8 @@
 """The Zenoh API as any client sees it, over real sessions: each reply under its
 queryable's own key, estimate and plan by get and to a late subscriber, ``serve``
 under ``$ZENOH_CONFIG`` saying what it waits for, ``sim`` saying where it listens; a
-repeated ``start``/``resume`` sends the rover nothing, a lowered step budget ends at once."""
+repeated ``start``/``resume`` sends the rover nothing, a lowered step budget ends at once,
+a raised one drives a rover that was done on."""
 
 from __future__ import annotations
 
@@ -320,3 +321,56 @@ def test_a_repeated_start_or_resume_sends_nothing_and_a_budget_lowered_below_the
     assert ended.kind == "mission" and ended.payload["state"] == "completed"
     assert ended.payload["reason"] == status["reason"]
     assert ended.wall == change.wall
+
+
+def test_a_budget_raised_over_zenoh_drives_a_done_vehicle_on_and_a_restart_finds_the_mission_as_it_ended(tmp_path):
+    """Over Zenoh, two SITL rovers, vehicle 2 on slow legs: vehicle 1 meets ``max_steps`` 3
+    (done) while vehicle 2 drives on; ``max_steps`` raised to 5 sends vehicle 1 a new
+    target on its ``mavlink/in`` at once and it takes its two more steps; the mission
+    completes with both at 5, a completed mission's budget is no longer raised, and a
+    restart on the journal finds it so."""
+    from conftest import query_json
+
+    from robustloc.bridges.mavlink_link import new_mavlink
+    from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+    m = Mission(tmp_path, steps=3, vehicles=(1, 2), arrival_timeout=600.0)   # no re-send on a slow leg
+    slow = m.sims[1] = SitlVehicle(m.sims[1].scenario, SitlConfig(vehicle=2, seed=4, lockstep=False,
+                                                                   params=(("CRUISE_SPEED", 0.001),)),
+                                   session=m.pair.b)   # 0.01 m at 1 mm/s: a leg of 10 s
+    parser, targets = new_mavlink(0, 0), []
+    sniff = m.pair.b.declare_subscriber(keys.mavlink_in("robustloc", 1), lambda s: targets.extend(
+        f for f in parser.parse_buffer(s.payload.to_bytes()) or [] if f.get_type() == "SET_POSITION_TARGET_LOCAL_NED"))
+    config, mission = keys.service_queryable("robustloc", "config"), keys.service_queryable("robustloc", "mission")
+    try:
+        try:
+            with Service(m.config, session=m.pair.a) as svc:
+                m.start_sims()
+                core, v1 = svc.core, svc.core.vehicles[1]
+                assert wait_until(lambda: v1.phase == "done", 60), core.mission_status()
+                assert wait_until(lambda: len(targets) == 3, 10), len(targets)   # its three targets are on the wire
+                done = query_json(m.pair.b, mission)["mission"]
+                raised = query_json(m.pair.b, config, {"max_steps": 5})
+                assert wait_until(lambda: len(targets) == 4, 10), len(targets)   # its next one, at once
+                assert wait_until(lambda: v1.steps == 5 and v1.phase == "done", 60), core.mission_status()
+                with slow._lock:   # vehicle 2 at the default speed again: its next legs take 0.1 s
+                    slow.rover.params.set("CRUISE_SPEED", 0.1)
+                assert svc.wait(timeout=60), core.mission_status()
+                ended = query_json(m.pair.b, mission)["mission"]
+                refused = query_json(m.pair.b, config, {"max_steps": 8})
+                sent_to_1 = len(targets)
+        finally:
+            sniff.undeclare()
+            m.stop_sims()
+        with Service(m.config, session=m.pair.a):
+            restored = query_json(m.pair.b, mission)["mission"]
+    finally:
+        m.close()
+    assert done["state"] == "running" and done["steps"]["1"] == 3 and done["steps"]["2"] < 3, done
+    assert raised["ok"] and raised["config"]["max_steps"] == 5, raised
+    assert sent_to_1 == 5, sent_to_1   # one a step: none sent twice
+    assert ended["state"] == "completed" and ended["steps"] == {"1": 5, "2": 5}, ended
+    assert ended["reason"] == "step budget met: 5 steps per vehicle", ended
+    assert refused["ok"] is False and "the mission is completed" in refused["error"], refused
+    assert {k: restored[k] for k in ("state", "reason", "steps", "max_steps")} == \
+        {k: ended[k] for k in ("state", "reason", "steps", "max_steps")}, restored

@@ -2,14 +2,16 @@
 of its update (live and after a restart), the diagnostics name the service and their time,
 and its health read as text names why it is degraded. In process, on a clock the test
 moves: a completed mission's vehicles are ``connected`` (not ``configuring``), its budgets
-are no longer changed, a budget lowered to the steps done completes it at once, and a
-mission command whose state the mission is already in is answered with a note, nothing
+are no longer changed, a budget lowered to the steps done completes it at once, one
+raised past them drives a vehicle done for want of steps again as a restart finds it, and
+a mission command whose state the mission is already in is answered with a note, nothing
 journaled."""
 
 from __future__ import annotations
 
 import time
 
+import pytest
 from conftest import open_zenoh_pair, query_json, wait_service_reachable, wait_until
 from test_service import Mission
 
@@ -329,5 +331,209 @@ def test_a_resume_of_an_operators_vehicle_in_guided_sends_its_target_once_and_ag
         again = core.request("mission", b'{"command": "resume", "vehicle": 1}')
         assert again["ok"] and again["mission"]["note"] == "already running"
         assert rig.sent_to(1)[n:] == ["SET_POSITION_TARGET_LOCAL_NED"]
+    finally:
+        rig.journal.close()
+
+
+def _parts(core) -> dict:
+    """What a restart must find as the live service left it: the mission, its budget and,
+    per vehicle, its phase, steps, target and who drives it."""
+    return {"mission": (core.mission, core.mission_reason, core.config.max_steps),
+            **{v: (vs.phase, vs.steps, vs.target, vs.control) for v, vs in core.vehicles.items()}}
+
+
+def _driving(rig, v: int) -> list:
+    """What was sent to vehicle ``v`` that sets it up or moves it: all but the requests for its origin."""
+    return [m for vv, m in rig.out.sent if vv == v and getattr(m, "command", None) != 512]   # MAV_CMD_REQUEST_MESSAGE
+
+
+def _targets(rig, v: int) -> list[tuple[float, float]]:
+    return [(float(m.x), float(m.y)) for vv, m in rig.out.sent
+            if vv == v and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+
+
+def _fleet(tmp_path, max_steps: int = 0):
+    """Vehicles 1 and 2 in process: vehicle 1 has done 3 steps (with ``max_steps`` 3 it has
+    met it: done; with 0, no budget, it is on its fourth), vehicle 2 is on its first."""
+    from test_faults_reboot import Rovers
+
+    rig = Rovers(tmp_path, vehicles=(1, 2))
+    assert rig.core.request("config", b'{"max_steps": %d}' % max_steps)["ok"]
+    for _ in range(4):
+        rig.step(1)
+    rig.step(2)
+    return rig
+
+
+def _restarted(tmp_path, rig, live: dict, heard: bool = False):
+    """The service restarted on ``rig``'s (closed) journal, the vehicles where ``rig`` left
+    them and their clocks on; it must find the mission and vehicles as ``live`` (:func:`_parts`)."""
+    from test_faults_reboot import Rovers
+
+    again = Rovers(tmp_path, vehicles=tuple(rig.core.vehicles), heard=heard)
+    again.pos, again.t_ms = dict(rig.pos), {v: t + 100 for v, t in rig.t_ms.items()}
+    if _parts(again.core) != live:
+        again.journal.close()
+        assert _parts(again.core) == live
+    return again
+
+
+def test_a_budget_raised_after_it_was_lowered_drives_the_vehicle_on_to_its_unfinished_target_as_a_restart_does(
+        tmp_path):
+    """In a fleet, ``max_steps`` lowered below vehicle 1's steps done ends its part mid-move;
+    raised to its steps done it stays done (nothing sent); raised above them it goes on to
+    the target it was on (sent again), live as a restart on the journal finds it, then on to
+    the new budget; the mission completes with it, and a completed mission's budget is no
+    longer raised."""
+    rig = _fleet(tmp_path)
+    try:
+        core, v1 = rig.core, rig.core.vehicles[1]
+        assert (v1.steps, v1.phase) == (3, "moving")
+        on = v1.target
+        assert core.request("config", b'{"max_steps": 2}')["ok"] and (v1.phase, core.mission) == ("done", "running")
+        sent = len(_driving(rig, 1))
+        assert core.request("config", b'{"max_steps": 3}')["ok"]   # still at the steps done
+        rig.now += 1.0
+        core.tick(rig.now)
+        assert v1.phase == "done" and len(_driving(rig, 1)) == sent
+        assert core.request("config", b'{"max_steps": 5}')["ok"]
+        assert (v1.phase, v1.steps, v1.target) == ("moving", 3, on) and _targets(rig, 1)[-1] == on
+        assert _targets(rig, 1)[-2:] == [on, on]   # the same move, again
+        assert core.counters["command.target_resent"] == 1
+        live = _parts(core)
+    finally:
+        rig.journal.close()
+    again = _restarted(tmp_path, rig, live, heard=True)
+    try:
+        again.pos[1] = on   # it went on to that target
+        core, v1, v2 = again.core, again.core.vehicles[1], again.core.vehicles[2]
+        for v in (1, 2):
+            again.report(v)   # its destination is the service's: driven again
+        while core.mission == "running":
+            for v in (1, 2):
+                if core.vehicles[v].phase == "moving":
+                    again.step(v)
+            assert v1.steps <= 5 and v2.steps <= 5, _parts(core)
+        assert (v1.steps, v2.steps, v1.phase, v2.phase) == (5, 5, "done", "done")
+        assert core.mission_reason == "step budget met: 5 steps per vehicle"
+        refused = core.request("config", b'{"max_steps": 8}')
+        assert refused["ok"] is False and "the mission is completed" in refused["error"], refused
+        assert (core.mission, v1.phase, core.config.max_steps) == ("completed", "done", 5)
+    finally:
+        again.journal.close()
+
+
+@pytest.mark.parametrize("command", ["running", "pause", "stop"])
+def test_a_budget_raised_past_a_done_vehicles_steps_drives_it_again_when_the_mission_runs_live_and_restored(
+        tmp_path, command):
+    """In a fleet, vehicle 1 met ``max_steps`` (done) while vehicle 2 drives on; the budget
+    raised (to 0, no budget, in a stopped mission) makes it idle again, as a restart on the
+    journal finds it: planned and sent its next target at once while the mission runs;
+    nothing is sent while it is paused or stopped, and its ``resume`` or ``start`` drives
+    it on."""
+    from robustloc.bridges.autopilot import GUIDED, HOLD
+
+    rig = _fleet(tmp_path, max_steps=3)
+    try:
+        core, v1, v2 = rig.core, rig.core.vehicles[1], rig.core.vehicles[2]
+        assert (v1.steps, v1.phase, v1.target, v2.phase, core.mission) == (3, "done", None, "moving", "running")
+        if command != "running":
+            assert core.request("mission", b'{"command": "%s"}' % command.encode())["ok"]
+            if command == "stop":   # its on_complete HOLD shows
+                for v in (1, 2):
+                    rig.heartbeat(v, HOLD)
+        before = len(_targets(rig, 1))
+        raised = b'{"max_steps": 0}' if command == "stop" else b'{"max_steps": 6}'
+        assert core.request("config", raised)["ok"]
+        assert v1.phase == ("moving" if command == "running" else "idle"), v1.phase
+        assert len(_targets(rig, 1)) == before + (command == "running")
+        live = _parts(core)
+    finally:
+        rig.journal.close()
+    again = _restarted(tmp_path, rig, live)
+    try:
+        core, v1 = again.core, again.core.vehicles[1]
+        for v in (1, 2):
+            again.heartbeat(v, HOLD if command == "stop" else GUIDED)
+            again.position(v)
+            again.report(v)   # its destination is the service's
+        if command != "running":
+            assert _targets(again, 1) == [] and v1.phase == "idle"
+            assert core.request("mission", b'{"command": "%s"}' % (b"resume" if command == "pause" else b"start"))["ok"]
+            again.now += 1.1
+            core.tick(again.now)   # configured again (GUIDED) after the stop's HOLD
+            for v in (1, 2):
+                again.heartbeat(v)
+            core.tick(again.now)
+        assert v1.phase == "moving" and len(_targets(again, 1)) == 1, (v1.phase, _targets(again, 1))
+        again.pos[1] = _targets(again, 1)[-1]
+        for _ in range(4):
+            again.step(1)
+        assert (v1.steps, v1.phase) == ((7, "moving") if command == "stop" else (6, "done")), (v1.steps, v1.phase)
+    finally:
+        again.journal.close()
+
+
+def test_a_budget_raised_leaves_an_operators_done_vehicle_the_operators_live_and_restored(tmp_path):
+    """Vehicle 1 met ``max_steps`` and was then taken by its operator (MANUAL): the budget
+    raised makes it idle again, but nothing is sent to it, live or after a restart, until
+    its operator hands it back (``resume`` of the vehicle); then it drives on."""
+    from robustloc.bridges.autopilot import MANUAL
+
+    rig = _fleet(tmp_path, max_steps=3)
+    try:
+        core, v1 = rig.core, rig.core.vehicles[1]
+        rig.heartbeat(1, MANUAL)
+        assert (v1.phase, v1.control) == ("done", "paused-by-operator")
+        sent = len(_driving(rig, 1))
+        assert core.request("config", b'{"max_steps": 6}')["ok"]
+        for _ in range(3):
+            rig.now += 1.0
+            rig.heartbeat(1, MANUAL)
+            core.tick(rig.now)
+        assert (v1.phase, v1.control) == ("idle", "paused-by-operator") and len(_driving(rig, 1)) == sent
+        live = _parts(core)
+    finally:
+        rig.journal.close()
+    again = _restarted(tmp_path, rig, live)
+    try:
+        core, v1 = again.core, again.core.vehicles[1]
+        for _ in range(2):
+            again.now += 1.0
+            again.heartbeat(1, MANUAL)
+            again.position(1)
+            core.tick(again.now)
+        assert _driving(again, 1) == [] and v1.control == "paused-by-operator"
+        assert core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
+        again.heartbeat(1)   # its operator put it back in GUIDED
+        core.tick(again.now)
+        assert (v1.phase, v1.control, len(_targets(again, 1))) == ("moving", "service", 1)
+    finally:
+        again.journal.close()
+
+
+def test_a_budget_raised_while_the_lowered_budgets_last_bearing_waits_for_its_update_counts_it_once(tmp_path):
+    """Vehicle 1's bearing is staged (completing) when ``max_steps`` is lowered below its
+    steps, then raised past them before the update: that step is counted once, by the
+    update, and the vehicle is planned once after it (not before it as well)."""
+    import math
+
+    from robustloc.bridges.messages import Bearing
+
+    rig = _fleet(tmp_path)
+    try:
+        core, v1 = rig.core, rig.core.vehicles[1]
+        rig.t_ms[1] += 100
+        rig.position(1)   # at its target
+        x, y = rig.pos[1]
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=rig.t_ms[1] / 1000, azimuth=math.atan2(1 - y, -x),
+                                               frame="world", sigma=0.1).to_bytes(), rig.now)
+        assert (v1.phase, v1.steps) == ("completing", 3)
+        assert core.request("config", b'{"max_steps": 2}')["ok"] and v1.phase == "done"
+        targets = len(_targets(rig, 1))
+        assert core.request("config", b'{"max_steps": 6}')["ok"]
+        assert v1.phase == "completing" and len(_targets(rig, 1)) == targets
+        core.tick(rig.now)
+        assert (v1.phase, v1.steps, len(_targets(rig, 1))) == ("moving", 4, targets + 1)
     finally:
         rig.journal.close()
