@@ -21,7 +21,7 @@ from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.service.vehicles import (
-    MISSED_WINDOW, NOT_READY_COMMANDS, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase,
+    BOOT_LIKE_WAIT, MISSED_WINDOW, NOT_READY_COMMANDS, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase,
 )
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
@@ -383,6 +383,10 @@ class ServiceApi:
             f"vehicle {v}: its telemetry comes on two clocks (two autopilots with SYSID_THISMAV {v}?)"
             for v, vs in self.vehicles.items()
             if vs.two_clocks_wall is not None and now - vs.two_clocks_wall <= TWO_CLOCKS_WINDOW] + [
+            f"vehicle {v}: disarmed out of GUIDED as after a reboot, {now - vs.boot_like[1]:.0f} s ago: nothing "
+            "sent until its telemetry tells a reboot from an operator's change"
+            for v, vs in self.vehicles.items()
+            if vs.boot_like is not None and now - vs.boot_like[1] > BOOT_LIKE_WAIT] + [
             f"vehicle {v}: {vs.bearings_missed} bearing(s) lost in transit (no longer in its sensor's cache)"
             for v, vs in self.vehicles.items()
             if vs.missed_wall is not None and now - vs.missed_wall <= MISSED_WINDOW] + [

@@ -363,6 +363,33 @@ def test_a_reboot_seen_first_in_attitude_is_the_reboots_not_an_operators(tmp_pat
         rig.journal.close()
 
 
+def test_a_boot_like_change_whose_telemetry_went_behind_and_stopped_waits_and_health_says_so(tmp_path):
+    """A boot-like change (MANUAL, disarmed after a silence) with one telemetry sample behind
+    its newest and then none: neither a reboot nor its clock going on can be seen, so nothing
+    is sent, and health says why the vehicle waits (it said nothing)."""
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        for _ in range(5):
+            rig.step(1)
+        n = len(rig.sent_to(1))
+        rig.now += 2.0
+        rig.heartbeat(1, MANUAL, armed=False)
+        rig.position(1, 0)                          # one sample of a clock from 0, then none
+        vs = rig.core.vehicles[1]
+        for _ in range(10):
+            rig.now += 1.0
+            rig.heartbeat(1, MANUAL, armed=False)
+            rig.core.tick(rig.now)
+        assert vs.boot_like is not None and vs.link != "rebooted" and vs.control == "service"
+        assert rig.sent_to(1)[n:] == []
+        health = rig.core.health(worker_alive=True)
+        assert health["status"] == "degraded"
+        assert any(r.startswith("vehicle 1: disarmed out of GUIDED as after a reboot") for r in health["reasons"]), \
+            health["reasons"]
+    finally:
+        rig.journal.close()
+
+
 def test_an_operators_disarm_out_of_guided_that_looks_like_a_boot_still_pauses_the_vehicle(tmp_path):
     """A ground station's MANUAL and disarm seen in one heartbeat after a silence (a link that
     faded a moment) look like a boot: the vehicle is its operator's at the next telemetry
