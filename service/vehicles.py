@@ -474,9 +474,11 @@ class VehicleControl:
         elif isinstance(tm, LocalPosition):
             self._on_position(vs, tm, now)
         elif isinstance(tm, Attitude):
-            if vs.link != Link.REBOOTED and tm.time < vs.newest_time - ATTITUDE_CLOCK_BACK:
+            if vs.link != Link.REBOOTED and tm.time < vs.newest_time - ATTITUDE_CLOCK_BACK and \
+                    msg.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1:
                 # its clock far behind its position's: ArduPilot sends ATTITUDE from its boot, but
                 # LOCAL_POSITION_NED only once its EKF has an origin, so a reboot shows here first
+                # (the autopilot's own: a gimbal or companion on its system id has a clock of its own)
                 self.counters["mavlink.attitude_clock_back"] += 1
                 self._clock_back(vs, tm.time, now)
             if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:

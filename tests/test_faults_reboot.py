@@ -363,6 +363,27 @@ def test_a_reboot_seen_first_in_attitude_is_the_reboots_not_an_operators(tmp_pat
         rig.journal.close()
 
 
+def test_an_attitude_of_another_component_on_its_own_clock_is_no_reboot(tmp_path):
+    """A gimbal or companion computer on the vehicle's system id sends ATTITUDE on a clock of
+    its own (here from 0): not the autopilot's, so no reboot; the vehicle goes on."""
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        for _ in range(5):
+            rig.step(1)
+        gimbal = mavlink2.MAVLink(None, 1, 154)
+        for k in range(20):
+            if k % 4 == 0:
+                rig.heartbeat(1)
+            frame = bytes(gimbal.attitude_encode(250 * k, 0, 0, 0.0, 0, 0, 0).pack(gimbal))
+            rig.core.handle_mavlink(1, mavlink2.MAVLink(None, 1, 1).parse_buffer(frame)[0], rig.now)
+            rig.now += 0.25
+            rig.core.tick(rig.now)
+        vs = rig.core.vehicles[1]
+        assert vs.link == "ready" and rig.core.counters.get("mavlink.attitude_clock_back", 0) == 0
+    finally:
+        rig.journal.close()
+
+
 def test_a_boot_like_change_whose_telemetry_went_behind_and_stopped_waits_and_health_says_so(tmp_path):
     """A boot-like change (MANUAL, disarmed after a silence) with one telemetry sample behind
     its newest and then none: neither a reboot nor its clock going on can be seen, so nothing
