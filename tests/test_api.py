@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import zenoh
@@ -290,10 +291,13 @@ def test_a_repeated_start_or_resume_sends_nothing_and_a_budget_lowered_below_the
                 sim.rover.params.set("CRUISE_SPEED", 0.0005)
             on_slow_leg = vs.steps + 1
             assert wait_until(lambda: vs.steps >= on_slow_leg and vs.phase == "moving", 30), core.mission_status()
+            with sim._lock:   # and slower still on it (200 s), so that a loaded machine's commands come mid-leg
+                sim.rover.params.set("CRUISE_SPEED", 0.00005)
+            query_json(m.pair.b, ask)   # answered by the worker: the step that sent this leg's target is done
             sent = dict(core.counters)
             out = sent["command.target"] + sent.get("command.target_resent", 0)
             assert wait_until(lambda: len(targets) == out, 10), (len(targets), out)   # its target is on the wire
-            n = len(targets)
+            n, mid_leg = len(targets), time.monotonic()
             replies = [query_json(m.pair.b, ask, r) for r in
                        ({"command": "start"}, {"command": "resume"}, {"command": "resume", "vehicle": 1})]
             steps = vs.steps
@@ -302,13 +306,15 @@ def test_a_repeated_start_or_resume_sends_nothing_and_a_budget_lowered_below_the
             assert wait_until(lambda: sim.state().mode == 4, 10), sim.state()   # its on_complete HOLD
             counted = {k: core.counters[k] - sent.get(k, 0) for k in ("command.target", "command.target_resent")}
             after, final_steps = targets[n:], vs.steps
+            took = time.monotonic() - mid_leg
     finally:
         sniff.undeclare()
         m.stop_sims()
         m.close()
     for r in replies:
         assert r["ok"] and r["mission"]["state"] == "running" and r["mission"]["note"] == "already running", r
-    assert counted == {"command.target": 0, "command.target_resent": 0} and after == [], (counted, after)
+    assert counted == {"command.target": 0, "command.target_resent": 0} and after == [], (counted, after, steps,
+                                                                                            final_steps, took)
     assert lowered["ok"] and lowered["config"]["max_steps"] == steps - 1, lowered
     assert status["state"] == "completed" and status["steps"] == {"1": steps} and final_steps == steps, status
     assert status["reason"] == (f"step budget lowered to {steps - 1} steps per vehicle, below the steps done "
