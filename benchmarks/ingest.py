@@ -66,12 +66,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def rss_mb(pid: int | str = "self") -> float:
+def status_mb(field: str, pid: int | str = "self") -> float | None:
+    """A size field of ``/proc/<pid>/status`` (``VmRSS``, ``VmHWM``), MB; None if absent."""
     with open(f"/proc/{pid}/status") as fh:
         for line in fh:
-            if line.startswith("VmRSS:"):
+            if line.startswith(f"{field}:"):
                 return int(line.split()[1]) / 1024.0
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return None
+
+
+def rss_mb(pid: int | str = "self") -> float:
+    rss = status_mb("VmRSS", pid)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 if rss is None else rss
 
 
 def settled_rss_mb() -> float:

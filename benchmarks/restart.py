@@ -38,6 +38,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ingest import status_mb  # (benchmarks/: one home for reading /proc/<pid>/status)
 from step import Recorder, Rover  # (the same in-process rover as step.py)
 
 from robustloc.service.config import ServiceConfig
@@ -50,11 +51,8 @@ RATE_HZ = 20.0
 
 def peak_mb(pid: int | str = "self") -> float:
     """The process's peak RSS (VmHWM), MB."""
-    with open(f"/proc/{pid}/status") as fh:
-        for line in fh:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
+    peak = status_mb("VmHWM", pid)
+    return float("nan") if peak is None else peak
 
 
 def reset_peak(pid: int | str = "self") -> None:

@@ -233,7 +233,7 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                                 if timed_out else mission.get("reason", "")),
                         truth=truth, observable=bool(est.get("observable")),
                         estimate_reason=str(est.get("reason") or ""),
-                        initial_range=float(np.mean(np.hypot(*(scenario.starts - scenario.source_array).T))))
+                        initial_range=scenario.initial_range)
     (opts.out / "result.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
     plot_trajectory(result, est.get("source_cov"), opts.out / "trajectory.png", scenario)
     return result

@@ -185,7 +185,7 @@ def run_serve(args: argparse.Namespace) -> int:
     finally:
         if view is not None:
             view.close()
-        _restore_signals(old)
+        restore_signals(old)
     print("robustloc serve: stopped cleanly", flush=True)
     return 0
 
@@ -274,13 +274,9 @@ def warn_replayed(replayed: Replayed, config: str | None, journal: str, command:
 
 
 def _stop_on_signals() -> tuple[threading.Event, dict]:
-    """An event set by SIGTERM or SIGINT, and the handlers it replaced (_restore_signals)."""
+    """An event set by SIGTERM or SIGINT, and the handlers it replaced (restore_signals)."""
     stop = threading.Event()
     return stop, stop_on_signals(stop, note=True)
-
-
-def _restore_signals(old: dict) -> None:
-    restore_signals(old)
 
 
 def run_router(args: argparse.Namespace) -> int:
@@ -299,7 +295,7 @@ def run_router(args: argparse.Namespace) -> int:
                 log.info("router %s: %d router(s), %d peer(s) linked", session.zid(),
                          len(list(session.info.routers_zid())), len(list(session.info.peers_zid())))
         finally:
-            _restore_signals(old)
+            restore_signals(old)
     print("robustloc router: stopped", flush=True)
     return 0
 
@@ -319,7 +315,7 @@ def run_view_command(args: argparse.Namespace) -> int:
         try:
             run_view(session, prefix, view, stop)
         finally:
-            _restore_signals(old)
+            restore_signals(old)
     print("robustloc view: stopped", flush=True)
     return 0
 

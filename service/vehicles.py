@@ -1043,7 +1043,8 @@ class VehicleControl:
         if not n or self.mission not in (Mission.RUNNING, Mission.PAUSED, Mission.STOPPED):
             return None
         # a step whose bearing is staged is done: the coming update counts it
-        steps = {vs.vehicle: vs.steps + (vs.phase == Phase.COMPLETING) for vs in self.vehicles.values()}
+        staged = self._staged_steps()
+        steps = {vs.vehicle: vs.steps + (vs.vehicle in staged) for vs in self.vehicles.values()}
         over = [vs for vs in self.vehicles.values() if steps[vs.vehicle] >= n and vs.phase != Phase.OUT]
         for vs in over:
             vs.phase = Phase.DONE
@@ -1056,7 +1057,11 @@ class VehicleControl:
         return (f"step budget lowered to {n} steps per vehicle, {'below' if below else 'at'} the steps done ({done})"
                 + (f" (vehicles {out} rebooted and left)" if out else ""))
 
-    def _under_budget_again(self, now: float) -> list[int]:
+    def _staged_steps(self) -> set[int]:
+        """The vehicles whose step's completing bearing is staged (the coming update counts the step)."""
+        return {v for kind, v, ev in self._staged if kind == "bearing" and ev["completes_step"]}
+
+    def _under_budget_again(self, now: float) -> None:
         """After ``max_steps`` was raised (or made 0, no budget) in a mission that is not over:
         each vehicle done for want of steps, with fewer done than the new budget, takes part
         again as a restart on the journal finds it (:meth:`Recovery._restore`): a step whose
@@ -1064,11 +1069,11 @@ class VehicleControl:
         budget left unfinished goes on (arrived, or its target sent again), otherwise it is
         planned. Only while the mission runs, and only a vehicle the service drives, is
         commanded (:meth:`_resume_vehicle`); an operator's stays the operator's, a paused or
-        stopped mission's goes on at its ``resume`` or ``start``. Returns the vehicles."""
+        stopped mission's goes on at its ``resume`` or ``start``."""
         n = self.config.max_steps
         if self.mission not in (Mission.RUNNING, Mission.PAUSED, Mission.STOPPED):
-            return []
-        staged = {v for kind, v, ev in self._staged if kind == "bearing" and ev["completes_step"]}
+            return
+        staged = self._staged_steps()
         again = [vs for vs in self.vehicles.values()
                  if vs.phase == Phase.DONE and (not n or vs.steps + (vs.vehicle in staged) < n)]
         for vs in again:
@@ -1082,7 +1087,6 @@ class VehicleControl:
             log.info("vehicle %d: step budget raised to %s: %s again", vs.vehicle, n or "none", vs.phase)
             if vs.link == Link.READY and self.mission == Mission.RUNNING:
                 self._resume_vehicle(vs, now)
-        return [vs.vehicle for vs in again]
 
     def _check_completion(self) -> None:
         phases = [o.phase for o in self.vehicles.values()]

@@ -113,7 +113,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     strategies, runs, steps, estimator, seed, jobs, guard, candidates are read).
     """
     scn = config.scenario
-    initial_range = float(np.mean(np.hypot(*(scn.source_array - scn.starts).T)))   # the vehicles' mean
+    initial_range = scn.initial_range   # the vehicles' mean
     threshold = 0.5 * initial_range
     cps = checkpoints(config.steps)
     data = arrays(results, config.strategies, config.runs, config.steps)

@@ -177,13 +177,22 @@ class Scenario(MissionModel):
         return math.radians(self.start_heading_deg)
 
     @property
+    def start_ranges(self) -> np.ndarray:
+        """(n_vehicles,) m from each vehicle's start to the source."""
+        return np.hypot(*(self.starts - self.source_array).T)
+
+    @property
+    def initial_range(self) -> float:
+        """m: the vehicles' mean start range, the scale of the scenario's distances."""
+        return float(np.mean(self.start_ranges))
+
+    @property
     def reach(self) -> float:
         """m: a bound on the |x|, |y| a vehicle of the scenario flies at: the largest of its
         source's and starts', plus the lesser of twice the farthest start's range (the
         decision rules circle the source or close in) and the whole run's path (steps x step)."""
         points = np.vstack([self.starts, self.source_array])
-        ranges = np.hypot(*(self.starts - self.source_array).T)
-        return float(np.abs(points).max() + min(2.0 * ranges.max(), self.steps * self.step))
+        return float(np.abs(points).max() + min(2.0 * self.start_ranges.max(), self.steps * self.step))
 
     def mavlink_problem(self, tolerance: float = 0.0) -> str | None:
         """Why the scenario cannot be flown over MAVLink (float32 local positions too coarse

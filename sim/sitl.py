@@ -102,11 +102,6 @@ class SitlVehicle:
         then raises it as a TransportError. A caller waiting on the mission wakes on it."""
         self._failure_sinks.append(sink)
 
-    @property
-    def error(self) -> BaseException | None:
-        """The error that ended the rover's loop (None while it runs or after a clean stop)."""
-        return self._error
-
     def add_camera_sink(self, sink: Callable[[BearingReading, bytes], None]) -> None:
         """Frames (needs ``config.camera``): the reading the picture shows and the encoded bytes."""
         self.rover.camera_sinks.append(sink)

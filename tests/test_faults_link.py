@@ -15,6 +15,7 @@ import select
 import socket
 import threading
 import time
+from typing import Any
 
 import pytest
 import zenoh
@@ -129,6 +130,14 @@ class TcpProxy:
         self.cut()
 
 
+def station_rig(tmp_path) -> tuple["LinkRig", Any]:
+    """A realtime :class:`LinkRig` whose rover also has a ground station of its own (system
+    255, a pymavlink connection) on its UDP link."""
+    udp = free_port("udp")
+    rig = LinkRig(tmp_path, 0, lockstep=False, udp=(f"udpout:127.0.0.1:{udp}",))
+    return rig, mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp}", source_system=255, source_component=190)
+
+
 class LinkRig:
     """Service on session a (listens), SITL on session b (connects through the proxy)."""
 
@@ -152,6 +161,7 @@ class LinkRig:
         self.targets: list[float] = []   # wall time of each SET_POSITION_TARGET the service put out
         self._parser = new_mavlink(0, 0)
         self._sub = self.a.declare_subscriber(keys.mavlink_in("robustloc", 1), self._on_in)
+        self._diag_subs: list = []
         self.truth: list[dict] = []
         self.sitl.add_truth_sink(lambda p: self.truth.append(json.loads(p)))
 
@@ -164,7 +174,17 @@ class LinkRig:
             if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
                 self.targets.append(time.monotonic())
 
+    def diagnostics(self, session: zenoh.Session) -> list[dict]:
+        """The service's diagnostics messages as ``session`` hears them, from now (the list
+        fills as they come; its subscriber is undeclared by :meth:`close`)."""
+        got: list[dict] = []
+        self._diag_subs.append(session.declare_subscriber(keys.diagnostics("robustloc"), lambda s: got.append(
+            json.loads(s.payload.to_bytes()))))
+        return got
+
     def close(self) -> None:
+        for sub in self._diag_subs:
+            sub.undeclare()
         self._sub.undeclare()
         try:
             self.sitl.stop()
@@ -187,9 +207,7 @@ def test_heartbeat_lost_5s_service_stops_commanding_failsafe_holds_then_resumes(
     rig = LinkRig(tmp_path, steps, sitl_params=(("FS_GCS_ENABLE", 1), ("FS_TIMEOUT", 1.5), ("FS_ACTION", 2),
                                                  ("SYSID_MYGCS", SERVICE_SYSTEM_ID)),
                   heartbeat_timeout=3.0, auto_resume_after_own_failsafe=auto_resume)
-    diags: list[dict] = []
-    dsub = rig.b.declare_subscriber(keys.diagnostics("robustloc"), lambda s: diags.append(
-        json.loads(s.payload.to_bytes())))
+    diags = rig.diagnostics(rig.b)
     try:
         with Service(rig.config, session=rig.a) as svc:
             rig.sitl.start()
@@ -233,7 +251,6 @@ def test_heartbeat_lost_5s_service_stops_commanding_failsafe_holds_then_resumes(
             state = svc.core.state()
         counters = state["counters"]
     finally:
-        dsub.undeclare()
         rig.close()
     assert counters["vehicle.heartbeat_lost"] == 1 and counters["vehicle.heartbeat_back"] == 1
     assert any("heartbeat lost" in r["reason"] for d in diags for r in d["last_rejections"])
@@ -287,9 +304,7 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
     so the service takes it for its operator's too and sends it nothing (it used to drive it on)."""
     if cache is not None:
         monkeypatch.setattr(mavlink_link, "OUT_CACHE", cache)
-    udp = free_port("udp")
-    rig = LinkRig(tmp_path, 0, lockstep=False, udp=(f"udpout:127.0.0.1:{udp}",))
-    station = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp}", source_system=255, source_component=190)
+    rig, station = station_rig(tmp_path)
     try:
         with Service(rig.config, session=rig.a) as svc:
             rig.sitl.start()
@@ -344,9 +359,7 @@ def _stall_past_the_lease_mid_leg(tmp_path, **cfg) -> tuple[dict, dict, int, lis
     leg_s = 1.5
     rig = LinkRig(tmp_path, steps, sitl_params=(("WP_SPEED", r / leg_s),), lockstep=False, lease_ms=1500,
                   heartbeat_timeout=3.0, arrival_timeout=30.0, **cfg)
-    diags: list[dict] = []
-    dsub = rig.a.declare_subscriber(keys.diagnostics("robustloc"), lambda s: diags.append(
-        json.loads(s.payload.to_bytes())))
+    diags = rig.diagnostics(rig.a)
     try:
         with Service(rig.config, session=rig.a) as svc:
             rig.sitl.start()
@@ -366,7 +379,6 @@ def _stall_past_the_lease_mid_leg(tmp_path, **cfg) -> tuple[dict, dict, int, lis
             health = svc.core.health(worker_alive=True)
             missed = svc.links[1].stats.get("missed", 0)
     finally:
-        dsub.undeclare()
         rig.close()
     with Journal(tmp_path / "journal.db") as j:
         events = [(e.kind, e.payload) for e in j.events(("odometry", "bearing"))]
@@ -445,9 +457,7 @@ def test_bearings_lost_past_the_sensors_cache_are_counted_and_named_by_health(tm
     (``bearing.missed``), says so on diagnostics, and health names the vehicle; they are not
     refused bearings."""
     rig = LinkRig(tmp_path, 5, lease_ms=1500)   # the SITL is not started: only this sensor publishes
-    diags: list[dict] = []
-    dsub = rig.a.declare_subscriber(keys.diagnostics("robustloc"), lambda s: diags.append(
-        json.loads(s.payload.to_bytes())))
+    diags = rig.diagnostics(rig.a)
     pub = None
     try:
         with Service(rig.config, session=rig.a) as svc:
@@ -473,7 +483,6 @@ def test_bearings_lost_past_the_sensors_cache_are_counted_and_named_by_health(tm
     finally:
         if pub is not None:
             pub.undeclare()
-        dsub.undeclare()
         rig.close()
     assert health["status"] == "degraded"
     assert "vehicle 1: 6 bearing(s) lost in transit (no longer in its sensor's cache)" in health["reasons"]

@@ -12,9 +12,7 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from pymavlink import mavutil
-
-from conftest import free_port, query_json, station_command, wait_until
+from conftest import query_json, station_command, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges import mavlink_link
 from robustloc.bridges.mavlink_link import MavlinkLink
@@ -25,7 +23,7 @@ from robustloc.service.vehicles import BOOT_LIKE_WAIT, REBOOT_CONFIRM
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 from robustloc.sim.ardupilot import GUIDED, HOLD
-from test_faults_link import LinkRig
+from test_faults_link import LinkRig, station_rig
 from test_fuzz_service import FakeOutputs
 
 MANUAL = 0
@@ -474,9 +472,7 @@ def test_a_manual_and_disarm_while_the_link_was_lost_pause_the_sitl_rover_once_i
     and disarms it. Back, its first heartbeat shows MANUAL, disarmed, as a boot's would: its
     clock goes on, so it is its operator's, with nothing sent to it (a reboot would be said)."""
     monkeypatch.setattr(mavlink_link, "OUT_CACHE", 1)
-    udp = free_port("udp")
-    rig = LinkRig(tmp_path, 0, lockstep=False, udp=(f"udpout:127.0.0.1:{udp}",))
-    station = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp}", source_system=255, source_component=190)
+    rig, station = station_rig(tmp_path)
     try:
         with Service(rig.config, session=rig.a) as svc:
             rig.sitl.start()
