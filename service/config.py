@@ -70,6 +70,8 @@ DURATIONS = {
     "backlog_grace": (False, 600.0),
     "reorder_window": (False, 60.0),
 }
+#: m/s²: the largest max_acceleration (10 g: no ground vehicle the service drives reaches it)
+MAX_ACCELERATION = 100.0
 RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget",
                 "plan_candidates")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file", "multicast_scouting")
@@ -106,6 +108,7 @@ class ServiceConfig:
     command_retry: float = 1.0              # s between GUIDED/arm retries
     backlog_grace: float = 10.0             # s of its own push-back on input not held against a vehicle's link
     reorder_window: float = 1.0             # s: older bearings within it are inserted in order
+    max_acceleration: float = 1.0           # m/s²: vehicles' largest (speeding up, braking, turning); 0 = unknown
     sigma_floor: float = -1.0               # rad: least bearing std used; -1 = the scenario's; 0 = trust the sensor
     journal: str = "robustloc-journal.db"   # SQLite journal (WAL, synchronous=FULL)
     system_id: int = SERVICE_SYSTEM_ID      # our MAVLink system id: not a ground station's 255
@@ -272,6 +275,8 @@ def _validate(c: ServiceConfig) -> None:
         v = getattr(c, name)
         if not math.isfinite(v) or v < 0:
             raise ConfigError(f"{name} must be a finite non-negative number, got {v}")
+    if not (math.isfinite(c.max_acceleration) and 0 <= c.max_acceleration <= MAX_ACCELERATION):
+        raise ConfigError(f"max_acceleration must be in [0, {MAX_ACCELERATION:g}] m/s², got {c.max_acceleration:g}")
     for name, (positive, hi) in DURATIONS.items():
         v = getattr(c, name)
         if not (math.isfinite(v) and (0 < v if positive else 0 <= v) and v <= hi):

@@ -20,8 +20,9 @@ import dataclasses
 import math
 
 from robustloc.bridges.messages import Bearing, MessageError
+from robustloc.graphs.criteria import covariance_criteria
 from robustloc.service.recovery import apply_event
-from robustloc.service.vehicles import Link, Mission, Phase, VehicleState, bearing_key
+from robustloc.service.vehicles import Link, Mission, Phase, VehicleState, bearing_key, interpolation_error
 
 FUTURE_TOLERANCE = 5.0  # s a bearing may lead the vehicle's newest telemetry before it is refused
 HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
@@ -259,37 +260,72 @@ class BearingIntake:
                      and b.time >= vs.arrival_time - 1e-6)
         if completes:
             vs.phase = Phase.COMPLETING
-        floor = self.mission_model.bearing_std if self.config.sigma_floor < 0 else self.config.sigma_floor
         ev = {"vehicle": v, "pose_index": k, "azimuth": b.azimuth, "azimuth_raw": b.azimuth, "frame": b.frame,
-              "sigma": max(b.sigma, floor), "sigma_reported": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
+              "sigma": self._sigma(b), "sigma_reported": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
         self._staged.append(("bearing", v, ev))
         vs.remember(key or bearing_key(b.sensor, b.seq, b.time, b.azimuth), b.azimuth, b.time,
                     self.config.reorder_window)
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
 
     def _refuse_in_gap(self, vs: VehicleState, b: Bearing) -> bool:
-        """Refuse ``b`` when its time falls in a gap of the vehicle's telemetry: the sample
-        before it is older than a telemetry period (+ HOLD_LEAD: :func:`_reach`, what a bearing
-        may lead the sample it goes onto by), a later one has come, and the vehicle moved
-        farther than its arrival tolerance in between. The samples of the gap were lost on
-        the way (a stall past Zenoh's lease through a bridge that caches nothing) and never
-        come, so its pose is not known: on the sample before the gap it would sit where the
-        vehicle was, not where it took it. Within the tolerance it is where the service holds
-        it to be at a target (a parked rover's EKF jitter, a sample lost on a radio link): the
-        bearing is placed as usual. Counted (``bearing.in_telemetry_gap``), said on
+        """Refuse ``b`` when its time falls in a gap of the vehicle's telemetry that its pose
+        cannot be bridged across. A gap: the sample before it is older than a telemetry period
+        (+ HOLD_LEAD: :func:`_reach`, what a bearing may lead the sample it goes onto by) and a
+        later one has come: the samples between were lost on the way (a radio link's losses, a
+        stall past Zenoh's lease through a bridge that caches nothing, the service's own
+        restart: :attr:`VehicleState.anchor`) and never come. The bearing goes onto the
+        position interpolated between the two (:meth:`VehicleState.belief_at`), which is
+        within :func:`interpolation_error` of where the vehicle was, given ``max_acceleration``;
+        it is refused when that bound exceeds what the bearing can tell (:meth:`_pose_slack`).
+        A vehicle that moved no farther than its arrival tolerance across the gap is where the
+        service holds it to be at a target (a parked rover's EKF jitter): placed as usual.
+        Counted (``bearing.in_telemetry_gap``; a bridged one ``bearing.gap_bridged``), said on
         diagnostics and by health."""
-        gap = vs.telemetry_gap(b.time, _reach(vs), self._tolerance())
-        if gap is None:
+        before, after = vs.samples_around(b.time)
+        if before is None or after is None:   # newer than every sample, or older than all: no gap
             return False
-        (t0, x0, y0), (t1, x1, y1) = gap
+        since, until = b.time - before[0], after[0] - b.time
+        if since <= _reach(vs):
+            return False
+        (t0, x0, y0), (t1, x1, y1) = before, after
+        moved = math.hypot(x1 - x0, y1 - y0)
+        if moved <= self._tolerance():
+            return False   # it stood still over the gap: where it was is where it is
+        error = interpolation_error(self.config.max_acceleration, since, until)
+        slack = self._pose_slack(b, vs.belief_at(b.time))
+        if error <= slack:
+            self.counters["bearing.gap_bridged"] += 1
+            return False
         self.counters["bearing.in_telemetry_gap"] += 1
         vs.gap_bearings += 1
         vs.gap_wall = self.clock()
+        off = ("no max_acceleration is set" if math.isinf(error) else
+               f"between them it may be {error:.3g} m off (max_acceleration {self.config.max_acceleration:g} m/s²)")
         self._refuse_bearing(b.vehicle,
             f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s falls in a "
             f"{_seconds(t1 - t0, 1)} s gap of its telemetry ({_seconds(t0)} s to {_seconds(t1)} s, "
-            f"{math.hypot(x1 - x0, y1 - y0):.3g} m apart): its pose is not known, refused")
+            f"{moved:.3g} m apart; {off}, more than the {slack:.3g} m its bearing tells): its pose is not "
+            "known, refused")
         return True
+
+    def _pose_slack(self, b: Bearing, at: tuple[float, float]) -> float:
+        """m a bearing's pose may be off and the bearing tell no difference: the arrival
+        tolerance (where the service holds a vehicle to be at a target), or its sigma times
+        the least range the current estimate allows from ``at`` (source estimate less 2 sigma
+        of it): off by that across the line of sight, its azimuth moves by its own sigma."""
+        slack = self._tolerance()
+        snap = self.snapshot
+        cov = None if snap is None or snap.source is None else snap.known_cov
+        if cov is not None:
+            spread = 2.0 * float(covariance_criteria(cov)["e"])
+            least = math.hypot(snap.source[0] - at[0], snap.source[1] - at[1]) - spread
+            slack = max(slack, self._sigma(b) * least)
+        return slack
+
+    def _sigma(self, b: Bearing) -> float:
+        """rad: the std a bearing is used with: its own, or the floor if larger."""
+        floor = self.mission_model.bearing_std if self.config.sigma_floor < 0 else self.config.sigma_floor
+        return max(b.sigma, floor)
 
     def _register(self, vs: VehicleState, t: float, x: float, y: float) -> None:
         ev = {"vehicle": vs.vehicle, "start": [x, y, vs.yaw], "time": t}

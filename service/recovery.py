@@ -331,6 +331,14 @@ class Recovery:
                     vs.phase, vs.target, vs.plan_time = Phase.IDLE, None, None
                     completing.append(vs)
         progress.finished(self.restored_events)
+        for vs in self.vehicles.values():
+            # where each vehicle was last known: what a bearing between then and its first live
+            # sample is placed from, by the rule of a gap of its telemetry (BearingIntake._refuse_in_gap)
+            known = [] if vs.belief is None else [(float(vs.pose_times[-1]), *vs.belief)]
+            sample = plan_from.get(str(vs.vehicle))
+            if sample is not None:
+                known.append(tuple(float(c) for c in sample[:3]))
+            vs.anchor = max(known, default=None)
         for v, p in last_plans.items():
             self.last_plan[v] = Plan.from_dict(p)
         for vs in self.vehicles.values():

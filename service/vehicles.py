@@ -184,6 +184,18 @@ def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
     return (sensor, seq, time) if seq else (sensor, 0, time, azimuth)
 
 
+def interpolation_error(max_acceleration: float, since: float, until: float) -> float:
+    """m: the farthest a vehicle whose acceleration (speeding up, braking or turning) never
+    exceeds ``max_acceleration`` m/s² can be from the point interpolated linearly between
+    two of its known positions, ``since`` s after the first and ``until`` s before the
+    second: ``a * since * until / 2`` (linear interpolation's error, |p(t) - L(t)| <=
+    (t - t0)(t1 - t)/2 * max|p''|; a T²/8 in the middle of a gap of T s), whatever its
+    speed. Infinite when no bound is set (``max_acceleration`` 0)."""
+    if max_acceleration <= 0:
+        return math.inf
+    return 0.5 * max_acceleration * max(since, 0.0) * max(until, 0.0)
+
+
 @dataclass
 class VehicleState:
     vehicle: int
@@ -201,6 +213,11 @@ class VehicleState:
     configure_commands: int = 0
     status_text: str = ""   # the autopilot's latest STATUSTEXT (at most 50 characters)
     telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
+    #: (t s, x, y) where the vehicle was before its first live telemetry sample, just after a
+    #: restart of ours: the newest journaled pose or planning sample; None: not restarted
+    anchor: tuple[float, float, float] | None = None
+    #: (the newest telemetry sample it was computed at, telemetry_period()): a cache
+    _period: tuple = (None, 0.0)
     yaw: float = 0.0
     attitude_seen: bool = False   # an ATTITUDE with a valid yaw has come (the start pose waits for it)
     first_position: tuple[float, float, float] | None = None   # (t, x, y) of the first position: the start pose
@@ -375,13 +392,18 @@ class VehicleState:
 
     def telemetry_period(self) -> float:
         """s (vehicle clock) between its telemetry samples: the median of the last 8
-        intervals; 0 with fewer than two samples."""
+        intervals; 0 with fewer than two samples. Computed once per newest sample."""
         n = len(self.telemetry)
         if n < 2:
             return 0.0
+        newest = self.telemetry[-1]
+        if self._period[0] is newest:   # the cache keeps the sample alive: no other can be it
+            return self._period[1]
         times = [self.telemetry[i][0] for i in range(max(0, n - 9), n)]
         gaps = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
-        return gaps[len(gaps) // 2] if gaps else 0.0
+        period = gaps[len(gaps) // 2] if gaps else 0.0
+        self._period = (newest, period)
+        return period
 
     @property
     def telemetry_time(self) -> float:
@@ -396,35 +418,28 @@ class VehicleState:
     def samples_around(self, t: float) -> tuple[tuple | None, tuple | None]:
         """The telemetry samples (t s, x, y) around vehicle time ``t``: the newest at or before
         it and the one after that (None where there is none), scanned from the newest end
-        (bearings are nearly always recent, so O(1))."""
+        (bearings are nearly always recent, so O(1)). Before the first live sample after a
+        restart, the :attr:`anchor` is the one before it."""
         after = None
         for s in reversed(self.telemetry):
             if s[0] <= t + 1e-9:
                 return s, after
             after = s
-        return None, after
+        a = self.anchor
+        return (a if a is not None and a[0] <= t + 1e-9 else None), after
 
     def belief_at(self, t: float) -> tuple[float, float] | None:
-        """Believed (x, y) at vehicle time t: the newest telemetry sample at or before t (the
-        oldest one kept for a time before them all)."""
+        """Believed (x, y) at vehicle time t: between two samples (:meth:`samples_around`)
+        interpolated linearly in the vehicle's clock; the newest sample for a time after
+        them all, the oldest one kept for a time before them all; None without telemetry."""
         if not self.telemetry:
             return None
         before, after = self.samples_around(t)
-        s = before or after
-        return (s[1], s[2])
-
-    def telemetry_gap(self, t: float, reach: float, still: float) -> tuple[tuple, tuple] | None:
-        """The samples (t s, x, y) around vehicle time ``t`` when it falls in a gap of the
-        vehicle's telemetry: the newest sample at or before it is more than ``reach`` s older,
-        a later one has come (the samples between were lost on the way: they never come
-        later, telemetry is taken in order), and the vehicle moved more than ``still`` m
-        between the two, so its position at ``t`` is not known. None otherwise."""
-        before, after = self.samples_around(t)
-        if before is None or after is None or t - before[0] <= reach:
-            return None
-        if math.hypot(after[1] - before[1], after[2] - before[2]) <= still:
-            return None   # it stood still over the gap: where it was is where it is
-        return before, after
+        if before is None or after is None:
+            s = before or after
+            return (s[1], s[2])
+        w = min(max((t - before[0]) / (after[0] - before[0]), 0.0), 1.0)
+        return (before[1] + w * (after[1] - before[1]), before[2] + w * (after[2] - before[2]))
 
     def to_dict(self, now: float) -> dict[str, Any]:
         return {

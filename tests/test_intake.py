@@ -454,7 +454,10 @@ def test_a_parked_vehicle_keeps_its_bearings_across_a_sample_lost_on_a_radio_lin
     tolerance), LOCAL_POSITION_NED at 4 Hz over a radio link that loses one sample: a bearing
     stamped in the lost sample's half-second is placed on the sample before it, as any
     other (it is where the service holds it to be), not refused, and health stays ok. The
-    same gap with a move past the tolerance refuses it."""
+    same gap with a move past the tolerance (30 cm) is bridged too: the bearing goes onto the
+    position interpolated between the samples around it (at the default max_acceleration of
+    1 m/s² within 1 m/s² x 0.45 s x 0.05 s / 2 = 1.1 cm of where the rover was); a gap of 3 s
+    (1.1 m off mid-gap) is not: refused, health degraded."""
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=1.0)
     journal = Journal(config.journal)
     core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
@@ -479,7 +482,19 @@ def test_a_parked_vehicle_keeps_its_bearings_across_a_sample_lost_on_a_radio_lin
         position(4.5, 0.3)                                   # 4.25 s lost, and 30 cm driven
         core.handle_bearing_payload(1, _b(4.45, 0.6, 2), 10.0)
         core.flush(10.0)
-        assert _gap_refusals(core) == 1 and [e.payload["seq"] for e in journal.events(("bearing",))] == [1]
+        assert _gap_refusals(core) == 0 and core.counters["bearing.gap_bridged"] == 1
+        rows = list(journal.events(("bearing",)))
+        assert [e.payload["seq"] for e in rows] == [1, 2]
+        odometry = list(journal.events(("odometry",)))[-1].payload
+        assert odometry["time"] == 4.45 and odometry["belief"][0] == pytest.approx(5.0 + 0.3 * 0.45 / 0.5)
+        assert rows[-1].payload["pose_index"] == len(core.vehicles[1].pose_times) - 1
+        assert core.health(True)["status"] == "ok"
+        position(7.5, 1.5)                                   # 3 s lost, and 1.2 m driven
+        core.handle_bearing_payload(1, _b(6.0, 0.7, 3), 10.0)
+        core.flush(10.0)
+        assert _gap_refusals(core) == 1 and [e.payload["seq"] for e in journal.events(("bearing",))] == [1, 2]
+        reason = core.rejections[-1].reason
+        assert "between them it may be 1.12 m off (max_acceleration 1 m/s²), more than the 0.1 m" in reason, reason
         assert core.health(True)["status"] == "degraded"
     finally:
         journal.close()

@@ -1,0 +1,200 @@
+"""A camera measuring while its rover drives, behind a radio link that loses telemetry.
+
+    python benchmarks/telemetry_gaps.py [--seconds 300] [--loss 0.05 0.10] [--camera-hz 5 10] [--seed 0]
+
+The service's core runs in this process on a real SQLite journal (a temp folder), fed
+through pymavlink's codec in the order the frames would arrive. The rover drives legs of
+``--leg`` m (straight, at ``--speed`` m/s, speeding up and braking at ``--accel`` m/s², a
+pause of 0.5 s and a new heading of ±90° at each corner); its LOCAL_POSITION_NED comes at
+4 Hz of its own clock with 3 mm of EKF jitter, each sample lost with probability
+``--loss`` (independently), arriving 20 ± 10 ms after its time; a camera takes a bearing
+of the source (15, 10) m at ``--camera-hz`` (1° of noise, its sigma said), arriving 30 ms
+after its time. The mission is idle (nothing commanded: the rover drives on its own).
+
+Per run (each loss x camera rate): bearings taken, refused for a time in a gap of the
+telemetry (``bearing.in_telemetry_gap``), other refusals, seconds health said the gap
+refusals (checked once a second), samples lost, the longest run of samples lost in a
+row, and the placement error of the accepted bearings: the distance from the pose each
+went onto (its journaled belief) to where the rover truly was at its time (m: median,
+95th percentile, largest). Last, one JSON line with every run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from robustloc.bridges.messages import Bearing
+from robustloc.service.config import ServiceConfig
+from robustloc.service.core import ServiceCore
+from robustloc.service.journal import Journal
+
+SOURCE = (15.0, 10.0)
+TELEMETRY_HZ = 4.0
+JITTER = 0.003              # m, the EKF's noise on each position
+CAMERA_SIGMA = math.radians(1.0)
+GAP_REASON = "stamped in a gap of its telemetry"
+
+
+class Sink:
+    """The service's outputs, dropped (nothing is commanded: the mission is idle)."""
+
+    def publish(self, topic: str, payload: bytes) -> None:
+        pass
+
+    def send(self, vehicle: int, msg) -> None:
+        pass
+
+    def commands_sent(self) -> None:
+        pass
+
+
+class Drive:
+    """The rover's true path: legs of ``leg`` m from (0, 0), a trapezoidal speed profile
+    (``speed`` m/s, ``accel`` m/s²), ``pause`` s stopped at each corner, each leg's heading
+    the last one ±90° at most (rng). ``at(t)``: (x, y) m at time ``t`` s (arrays too)."""
+
+    def __init__(self, seconds: float, rng: np.random.Generator, leg: float = 4.0, speed: float = 1.0,
+                 accel: float = 1.0, pause: float = 0.5) -> None:
+        ramp = min(speed / accel, math.sqrt(leg / accel))        # s speeding up (and braking)
+        top = accel * ramp
+        drive = 2.0 * ramp + (leg - accel * ramp * ramp) / top   # s a leg takes
+        corners, times, arcs = [np.zeros(2)], [0.0], [0.0]
+        heading, t = 0.0, 0.0
+        while t < seconds + 10.0:
+            heading += rng.uniform(-math.pi / 2, math.pi / 2)
+            corners.append(corners[-1] + leg * np.array([math.cos(heading), math.sin(heading)]))
+            t += pause
+            times.append(t)
+            arcs.append(arcs[-1])
+            # the arc length along the leg at a fine grid of its time
+            for tau in np.linspace(0.0, drive, 200)[1:]:
+                if tau < ramp:
+                    s = 0.5 * accel * tau * tau
+                elif tau > drive - ramp:
+                    s = leg - 0.5 * accel * (drive - tau) ** 2
+                else:
+                    s = 0.5 * accel * ramp * ramp + top * (tau - ramp)
+                times.append(t + tau)
+                arcs.append((len(corners) - 2) * leg + s)
+            t += drive
+        self.times, self.arcs = np.array(times), np.array(arcs)
+        self.corners = np.array(corners)
+        self.corner_arcs = leg * np.arange(len(corners))
+
+    def at(self, t):
+        s = np.interp(t, self.times, self.arcs)
+        return np.interp(s, self.corner_arcs, self.corners[:, 0]), np.interp(s, self.corner_arcs, self.corners[:, 1])
+
+
+def events(drive: Drive, seconds: float, loss: float, camera_hz: float, rng: np.random.Generator) -> tuple[list, dict]:
+    """(arrival wall s, kind, ...) in arrival order, and the link's losses."""
+    out, lost, run, longest = [], 0, 0, 0
+    for k in range(1, int(seconds * TELEMETRY_HZ)):
+        t = k / TELEMETRY_HZ
+        if k > 8 and rng.random() < loss:    # the first two seconds come whole: the vehicle registers
+            lost, run = lost + 1, run + 1
+            longest = max(longest, run)
+            continue
+        run = 0
+        x, y = drive.at(t)
+        out.append((t + 0.02 + rng.uniform(-0.01, 0.01), "position", t,
+                     float(x + rng.normal(0, JITTER)), float(y + rng.normal(0, JITTER))))
+    seq, t = 0, 2.0
+    while t < seconds - 1.0:
+        seq += 1
+        x, y = drive.at(t)
+        az = math.atan2(SOURCE[1] - y, SOURCE[0] - x) + rng.normal(0, CAMERA_SIGMA)
+        out.append((t + 0.03, "bearing", t, az, seq))
+        t += 1.0 / camera_hz
+    out += [(float(s), "second") for s in range(1, int(seconds) + 1)]
+    return sorted(out, key=lambda e: e[0]), {"lost": lost, "longest_loss_run": longest}
+
+
+def run(seconds: float, loss: float, camera_hz: float, seed: int, folder: Path, **drive_args) -> dict:
+    rng = np.random.default_rng(seed)
+    drive = Drive(seconds, rng, **drive_args)
+    evs, link = events(drive, seconds, loss, camera_hz, rng)
+    config = ServiceConfig(vehicles=(1,), journal=str(folder / f"j-{loss}-{camera_hz}-{seed}.db"), autostart=False,
+                           step=2.0, sigma_floor=0.0)
+    now = [0.0]
+    mav = M.MAVLink(None, srcSystem=1, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
+
+    def wire(msg):
+        return mav.decode(bytearray(msg.pack(mav)))
+    with Journal(config.journal) as journal:
+        core = ServiceCore(config, journal, Sink(), clock=lambda: now[0])
+        core.handle_mavlink(1, wire(mav.heartbeat_encode(10, 3, 0, 15, 4)), 0.0)
+        core.handle_mavlink(1, wire(mav.attitude_encode(0, 0, 0, 0.0, 0, 0, 0)), 0.0)
+        degraded = bearings = 0
+        for ev in evs:
+            now[0] = ev[0]
+            if ev[1] == "position":
+                core.handle_mavlink(1, wire(mav.local_position_ned_encode(int(round(1000 * ev[2])), ev[3], ev[4],
+                                                                          0, 0, 0, 0)), ev[0])
+            elif ev[1] == "bearing":
+                bearings += 1
+                core.handle_bearing_payload(1, Bearing(vehicle=1, time=ev[2], azimuth=ev[3], frame="world",
+                                                       sigma=CAMERA_SIGMA, seq=ev[4], sensor="camera").to_bytes(),
+                                            ev[0])
+            else:
+                core.tick(ev[0])
+                degraded += any(GAP_REASON in r for r in core.health(True)["reasons"])
+            core.flush(ev[0])
+        core.tick(now[0] + 1.0)
+        core.flush(now[0] + 1.0, force=True)
+        beliefs = [journal_pose(e) for e in journal.events(("vehicle", "odometry"))]
+        errors = []
+        for e in journal.events(("bearing",)):
+            x, y = drive.at(e.payload["time"])
+            bx, by = beliefs[e.payload["pose_index"]]
+            errors.append(math.hypot(bx - x, by - y))
+        gap = core.counters.get("bearing.in_telemetry_gap", 0)
+        errors = np.array(errors) if errors else np.zeros(1)
+        return {"loss": loss, "camera_hz": camera_hz, "seconds": seconds, "bearings": bearings,
+                "accepted": len(errors), "in_gap_refused": gap,
+                "other_refused": core.counters.get("rejected.bearing", 0) - gap,
+                "degraded_s": degraded, **link,
+                "placement_m": {"median": round(float(np.median(errors)), 4),
+                                "p95": round(float(np.percentile(errors, 95)), 4),
+                                "max": round(float(errors.max()), 4)}}
+
+
+def journal_pose(e) -> tuple[float, float]:
+    p = e.payload
+    return tuple(p["start"][:2]) if e.kind == "vehicle" else tuple(p["belief"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=300.0)
+    ap.add_argument("--loss", type=float, nargs="+", default=[0.05, 0.10])
+    ap.add_argument("--camera-hz", type=float, nargs="+", default=[5.0, 10.0])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--leg", type=float, default=4.0)
+    ap.add_argument("--speed", type=float, default=1.0)
+    ap.add_argument("--accel", type=float, default=1.0)
+    args = ap.parse_args()
+    runs = []
+    with tempfile.TemporaryDirectory() as folder:
+        for loss in args.loss:
+            for hz in args.camera_hz:
+                r = run(args.seconds, loss, hz, args.seed, Path(folder), leg=args.leg, speed=args.speed,
+                        accel=args.accel)
+                runs.append(r)
+                print(f"loss {loss:.0%} camera {hz:g} Hz: {r['in_gap_refused']} of {r['bearings']} bearings "
+                      f"refused in a gap ({r['other_refused']} otherwise), health degraded {r['degraded_s']} s "
+                      f"of {r['seconds']:g}; {r['lost']} samples lost, at most {r['longest_loss_run']} in a row; "
+                      f"placement error median {r['placement_m']['median']} m, 95 % {r['placement_m']['p95']} m, "
+                      f"max {r['placement_m']['max']} m", flush=True)
+    print(json.dumps({"runs": runs}))
+
+
+if __name__ == "__main__":
+    main()
