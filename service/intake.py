@@ -285,8 +285,8 @@ class BearingIntake:
         if before is None or after is None:   # newer than every sample, or older than all: no gap
             return False
         since, until = b.time - before[0], after[0] - b.time
-        if since <= _reach(vs):
-            return False
+        if before is not vs.anchor and since <= _reach(vs):
+            return False   # the vehicle's own cadence: no sample lost (the anchor is no sample of it)
         (t0, x0, y0), (t1, x1, y1) = before, after
         moved = math.hypot(x1 - x0, y1 - y0)
         if moved <= self._tolerance():

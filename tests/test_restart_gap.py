@@ -1,0 +1,110 @@
+"""A restart's gap: the bearings between the newest journaled pose and a vehicle's first live
+telemetry sample after the restart.
+
+The service's core drives on a real SQLite journal (its writer process) while the rover
+drives at 1 m/s; what is durable is copied as a kill leaves it (SQLite's backup API) and a
+fresh ServiceCore restores from the copy. The rover drove on meanwhile; its sensor's cache
+delivers the bearings it took while the service was down, then its first live sample
+comes. Those bearings fall in the gap between where the journal last had the rover and
+that sample: each is placed between the two, by the rule of a gap of the telemetry
+(BearingIntake._refuse_in_gap), or refused; none goes onto the first live sample, 3 m
+away from where the rover took it.
+"""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+
+import pytest
+from test_policy import Outputs, _mav, _wire
+
+from robustloc.bridges.messages import Bearing
+from robustloc.service.config import ServiceConfig
+from robustloc.service.core import ServiceCore
+from robustloc.service.journal import Journal
+
+SOURCE = (20.0, 10.0)
+
+
+def _rover_x(t: float) -> float:
+    """m north at vehicle time t s: the rover drives north at 1 m/s from t = 1 s."""
+    return t - 1.0
+
+
+def _position(core: ServiceCore, mav, t: float) -> None:
+    core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), _rover_x(t), 0.0,
+                                                                      0, 1.0, 0, 0)), 10.0)
+
+
+def _bearing(core: ServiceCore, t: float, seq: int) -> None:
+    az = math.atan2(SOURCE[1], SOURCE[0] - _rover_x(t))
+    core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=az, frame="world", sigma=0.01,
+                                           seq=seq).to_bytes(), 10.0)
+
+
+def test_bearings_between_the_journals_newest_pose_and_the_first_live_sample_are_placed_between_or_refused(
+        tmp_path):
+    """Live: LOCAL_POSITION_NED at 4 Hz from 1 s to 5 s, bearings 0.2 s before each sample
+    and at it. The kill copy ends with the pose of 5.0 s (at 4 m). After the restart, the
+    bearings of 5.1, 5.3, 6.0 and 7.9 s come, then the first live sample, at 8.0 s (7 m):
+    a 3 s gap, 1 m/s² bounds the interpolation's error by 0.15 m at 5.1 s and 7.9 s (within
+    the 0.2 m arrival tolerance: placed at 4.1 m and 6.9 m, where the rover was) and by
+    0.41 m and 1 m at 5.3 s and 6.0 s (refused, counted, health names them). Before, all
+    four went onto the first live sample's position: the first on a new pose at 5.1 s
+    believed at 7 m, the three others on that pose."""
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "live.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    mav = _mav(1)
+    seq = 0
+    with Journal(config.journal) as journal:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        for k in range(17):
+            t = 1.0 + 0.25 * k
+            _position(core, mav, t)
+            for bt in (round(t - 0.2, 3), t):
+                if bt > 1.0:
+                    seq += 1
+                    _bearing(core, bt, seq)
+            core.flush(10.0)
+        assert float(core.vehicles[1].pose_times[-1]) == 5.0 and core.vehicles[1].belief == (4.0, 0.0)
+        with sqlite3.connect(f"file:{journal.path}?mode=ro", uri=True) as a, \
+                sqlite3.connect(tmp_path / "killed.db") as b:
+            a.backup(b)   # what is durable now: what a kill leaves
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "killed.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    with Journal(config.journal) as journal:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 20.0)
+        vs = core.vehicles[1]
+        assert vs.anchor == (5.0, 4.0, 0.0) and not vs.telemetry
+        before = len(list(journal.events(("bearing",))))
+        for bt in (5.1, 5.3, 6.0, 7.9):   # the sensor's cache, after the restart
+            seq += 1
+            _bearing(core, bt, seq)
+        assert core.counters["bearing.held"] == 4   # no live telemetry yet: nothing to place them from
+        _position(core, mav, 8.0)
+        core.flush(20.0)
+        odometry = {e.payload["time"]: e.payload["belief"] for e in journal.events(("odometry",))}
+        placed = [e.payload for e in journal.events(("bearing",))][before:]
+        assert [p["time"] for p in placed] == [5.1, 7.9]
+        for p in placed:   # each on a pose of its own, where the rover was at its time
+            assert odometry[p["time"]] == pytest.approx([_rover_x(p["time"]), 0.0], abs=1e-9)
+        assert len({p["pose_index"] for p in placed}) == 2
+        assert core.counters["bearing.in_telemetry_gap"] == 2 and core.counters["bearing.gap_bridged"] == 2
+        reasons = [r.reason for r in list(core.rejections)[-2:]]
+        assert "timestamp 5.300 s falls in a 3.0 s gap of its telemetry (5.000 s to 8.000 s, 3 m apart; " \
+               "between them it may be 0.405 m off" in reasons[0], reasons
+        assert "timestamp 6.000 s" in reasons[1] and "it may be 1 m off" in reasons[1], reasons
+        health = core.health(True)
+        assert "vehicle 1: 2 bearing(s) refused, stamped in a gap of its telemetry (its frames lost on the way)" \
+            in health["reasons"]
+        # the live telemetry goes on: its cadence is the vehicle's own again, nothing refused
+        for k in range(1, 5):
+            t = 8.0 + 0.25 * k
+            _position(core, mav, t)
+            seq += 1
+            _bearing(core, t - 0.1, seq)
+            core.flush(20.0)
+        assert core.counters["bearing.in_telemetry_gap"] == 2
+        assert [e.payload["time"] for e in journal.events(("bearing",))][-4:] == [8.15, 8.4, 8.65, 8.9]
