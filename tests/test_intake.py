@@ -3,6 +3,8 @@ and the SITL's idempotent re-sent target (a restarted service's re-send is no ne
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from test_policy import Outputs, _mav, _wire
@@ -502,3 +504,82 @@ def test_a_parked_vehicle_keeps_its_bearings_across_a_sample_lost_on_a_radio_lin
 
 def _gap_refusals(core) -> int:
     return core.counters.get("bearing.in_telemetry_gap", 0)
+
+
+def test_a_bearing_in_a_gap_is_placed_when_its_sigma_times_the_range_bounds_the_interpolation(tmp_path):
+    """paper-2016's step (1 cm: an arrival tolerance of 1 mm), a rover driving 0.1 m/s with
+    LOCAL_POSITION_NED at 4 Hz and a goniometer at 4 Hz, the source ~1 m away: once the
+    source is estimated, a sample lost while it drives leaves a 0.5 s gap; at 0.375 s into it
+    the default 1 m/s² bounds the interpolation's error by 2.3 cm: far past the tolerance,
+    within the bearing's sigma (0.1 rad) times the least range the estimate allows. Placed,
+    between the samples; with no estimate of the source (its own tolerance alone) the same
+    gap refuses it."""
+    source = np.array([0.5, 1.0])
+
+    def drive(core, lose: float, samples: int):
+        mav = _mav(1)
+        for k in range(1, samples):
+            t = 1.0 + 0.25 * k
+            x = 0.025 * k
+            if abs(t - lose) > 1e-9:
+                core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), x, 0.0,
+                                                                                  0, 0, 0, 0)), 10.0)
+            bt = t - 0.125 if abs(t - 0.125 - lose) < 0.2 else t
+            az = math.atan2(source[1], source[0] - (bt - 1.0) * 0.1)
+            core.handle_bearing_payload(1, _b(bt, az, k), 10.0)
+            core.flush(10.0)
+
+    core, journal = _core(tmp_path)     # telemetry at 1.0 s, at (0, 0)
+    try:
+        drive(core, lose=7.0, samples=26)   # the sample at 7 s lost; the bearing of 7.125 s in its gap
+        assert core.snapshot.source is not None and core.snapshot.known_cov is not None
+        assert _gap_refusals(core) == 0 and core.counters["bearing.gap_bridged"] == 1
+        odometry = {e.payload["time"]: e.payload["belief"] for e in journal.events(("odometry",))}
+        assert odometry[7.125][0] == pytest.approx(0.1 * 6.125)
+        assert odometry[6.875][0] == pytest.approx(0.1 * 5.875)   # within the cadence: interpolated too
+    finally:
+        journal.close()
+    other = tmp_path / "no-estimate"
+    other.mkdir()
+    core, journal = _core(other)
+    try:
+        drive(core, lose=1.75, samples=5)   # the same gap before any estimate of the source
+        assert _gap_refusals(core) == 1 and "more than the 0.001 m its bearing tells" in core.rejections[-1].reason
+    finally:
+        journal.close()
+
+
+def test_the_telemetry_period_is_computed_once_per_sample_and_not_for_a_bearing_no_sample_brackets(
+        tmp_path, monkeypatch):
+    """The median of the last 8 intervals is kept until the next sample; a bearing at or
+    after the newest sample, the usual case, cannot be in a gap and asks for no period."""
+    from robustloc.service.vehicles import VehicleState
+
+    vs = VehicleState(vehicle=1)
+    for k in range(10):
+        vs.telemetry.append((0.25 * k, 0.0, 0.0))
+    assert vs.telemetry_period() == 0.25
+    vs.telemetry.append((2.5, 0.0, 0.0))
+    vs.telemetry.append((3.5, 0.0, 0.0))
+    vs.telemetry.append((4.5, 0.0, 0.0))
+    vs.telemetry.append((5.5, 0.0, 0.0))
+    vs.telemetry.append((6.5, 0.0, 0.0))
+    assert vs.telemetry_period() == 1.0     # recomputed: 5 of the last 8 intervals are 1 s
+    vs.telemetry.clear()
+    assert vs.telemetry_period() == 0.0
+
+    core, journal = _core(tmp_path)     # telemetry at 1.0 s, at (0, 0)
+    try:
+        calls = []
+        real = VehicleState.telemetry_period
+        monkeypatch.setattr(VehicleState, "telemetry_period", lambda self: calls.append(1) or real(self))
+        mav = _mav(1)
+        for k in range(1, 40):
+            t = 1.0 + 0.25 * k
+            core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), 0.01 * k, 0.0,
+                                                                              0, 0, 0, 0)), 10.0)
+            core.handle_bearing_payload(1, _b(t, 0.5, k), 10.0)   # at the newest sample: staged at once
+            core.flush(10.0)
+        assert len(list(journal.events(("bearing",)))) == 39 and calls == []
+    finally:
+        journal.close()
