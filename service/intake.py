@@ -3,16 +3,16 @@
 Each vehicle's LOCAL_POSITION_NED (its odometry belief, in ``time_boot_ms``) is kept in a
 short history; a bearing stamped ``t`` (s, vehicle clock) is attached to the belief at
 ``t`` (interpolated between the samples around it): a new pose (odometry step from the
-last pose) when the vehicle moved, else the last pose. A bearing newer than the newest telemetry is held until telemetry reaches its
-time (Zenoh keys are not ordered against each other); an older one within
-``reorder_window`` s is attached to the pose at its time; older than that it is refused
-with a counted reason. Bearings before a vehicle's first position wait (``early``), and
-those that come while its telemetry is behind its newest sample (a possible reboot) wait
-as ``suspect`` until that resolves. One whose time falls in a gap of the vehicle's
-telemetry (samples lost on the way, or the service's restart) is placed across it when the
-vehicle's ``max_acceleration`` bounds where it was within what the bearing tells, else
-refused: its pose is not known. Accepted bearings are *staged*: journaled and applied by the next
-:meth:`ServiceCore.flush`.
+last pose) when the vehicle moved, else the last pose. A bearing newer than the newest
+telemetry is held until telemetry reaches its time (Zenoh keys are not ordered against
+each other); an older one within ``reorder_window`` s is attached to the pose at its
+time; older than that it is refused with a counted reason. Bearings before a vehicle's
+first position wait (``early``), and those that come while its telemetry is behind its
+newest sample (a possible reboot) wait as ``suspect`` until that resolves. One whose time
+falls in a gap of the vehicle's telemetry (samples lost on the way, or the service's
+restart) is placed across it when the vehicle's ``max_acceleration`` bounds where it was
+within what the bearing tells, else refused: its pose is not known. Accepted bearings are
+*staged*: journaled and applied by the next :meth:`ServiceCore.flush`.
 """
 
 from __future__ import annotations
