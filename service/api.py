@@ -120,7 +120,9 @@ class ServiceApi:
         if bad. An invalid change is refused and counted like any bad input, and so is a new
         budget (BUDGET_KEYS) for a completed mission; a valid one the planner cannot run
         (:meth:`_try_config`) is refused too, the config stays as it was, and the refusal is
-        journaled with its reason (never as applied)."""
+        journaled with its reason (never as applied). Nothing changes before the change's
+        row is durable: a write that fails (StorageError) leaves the config, the vehicles and
+        the mission as they were."""
         if not isinstance(changes, dict):
             self.reject("config", "payload must be a JSON object")
             raise ConfigError("config change must be a JSON object")
@@ -144,18 +146,21 @@ class ServiceApi:
             self.reject("config", str(exc))
             raise
         event = ("config", None, {"config": new.runtime_dict(), "reason": "request", "changes": changes})
-        if "max_steps" not in budgets:
+        over, done = self._over_budget(new.max_steps) if "max_steps" in budgets else ([], None)
+
+        def apply() -> None:
+            self.config = new
+            for vs in over:   # lowered to its steps done, or below: no further step
+                vs.phase = Phase.DONE
+
+        if done is None:
             self.journal.append_many([event])
-            self.config = new
-        else:
-            self.config = new
-            done = self._done_over_budget()   # lowered to the steps done, or below: no further step
-            if done is None:
-                self.journal.append_many([event])
+            apply()
+            if "max_steps" in budgets:
                 # raised: a vehicle done for want of steps drives again, as a restart would find it
                 self._under_budget_again(self.clock())
-            else:   # the change and the completion it causes in one transaction
-                self._set_mission(Mission.COMPLETED, done, also=[event])
+        else:   # the change and the completion it causes in one transaction
+            self._set_mission(Mission.COMPLETED, done, also=[event], then=apply)
         self.counters["config.changes"] += 1
         return new.runtime_dict()
 

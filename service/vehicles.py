@@ -53,6 +53,7 @@ import enum
 import logging
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -1034,28 +1035,25 @@ class VehicleControl:
             return
         self._check_completion()
 
-    def _done_over_budget(self) -> str | None:
-        """After ``max_steps`` was lowered: each vehicle that has done that many steps or
-        more is done at once, with no further step (the one it may be driving to is left
-        unfinished). Returns the mission's completion reason when that leaves no vehicle to
-        drive, else None."""
-        n = self.config.max_steps
+    def _over_budget(self, n: int) -> tuple[list[VehicleState], str | None]:
+        """If ``max_steps`` were lowered to ``n``: the vehicles that have done that many steps
+        or more, done at once with no further step (the one each may be driving to is left
+        unfinished), and the mission's completion reason when that leaves no vehicle to
+        drive, else None. Changes nothing: the change is journaled first."""
         if not n or self.mission not in (Mission.RUNNING, Mission.PAUSED, Mission.STOPPED):
-            return None
+            return [], None
         # a step whose bearing is staged is done: the coming update counts it
         staged = self._staged_steps()
         steps = {vs.vehicle: vs.steps + (vs.vehicle in staged) for vs in self.vehicles.values()}
         over = [vs for vs in self.vehicles.values() if steps[vs.vehicle] >= n and vs.phase != Phase.OUT]
-        for vs in over:
-            vs.phase = Phase.DONE
-        phases = [o.phase for o in self.vehicles.values()]
-        if not over or not all(p in (Phase.DONE, Phase.OUT) for p in phases):
-            return None
+        left = [o for o in self.vehicles.values() if o not in over and o.phase not in (Phase.DONE, Phase.OUT)]
+        if not over or left:
+            return over, None
         done = ", ".join(f"vehicle {vs.vehicle}: {steps[vs.vehicle]}" for vs in over)
         out = [o.vehicle for o in self.vehicles.values() if o.phase == Phase.OUT]
         below = any(steps[vs.vehicle] > n for vs in over)
-        return (f"step budget lowered to {n} steps per vehicle, {'below' if below else 'at'} the steps done ({done})"
-                + (f" (vehicles {out} rebooted and left)" if out else ""))
+        return over, (f"step budget lowered to {n} steps per vehicle, {'below' if below else 'at'} the steps done "
+                      f"({done})" + (f" (vehicles {out} rebooted and left)" if out else ""))
 
     def _staged_steps(self) -> set[int]:
         """The vehicles whose step's completing bearing is staged (the coming update counts the step)."""
@@ -1095,14 +1093,18 @@ class VehicleControl:
             self._set_mission(Mission.COMPLETED, f"step budget met: {self.config.max_steps} steps per vehicle"
                               + (f" (vehicles {out} rebooted and left)" if out else ""))
 
-    def _set_mission(self, state: Mission, reason: str, also: list | None = None) -> None:
+    def _set_mission(self, state: Mission, reason: str, also: list | None = None,
+                     then: Callable[[], None] | None = None) -> None:
         """Enter ``state`` because of ``reason``, journaled first (with the events ``also``,
-        (kind, vehicle, payload), in the same transaction)."""
+        (kind, vehicle, payload), in the same transaction; ``then``: the changes they record,
+        made once it is durable, before the mission's)."""
         ending = state in (Mission.COMPLETED, Mission.STOPPED) and self.mission in (Mission.RUNNING, Mission.PAUSED)
         event = {"state": state, "reason": reason}
         if ending:
             event["on_complete"] = self.config.on_complete
         self.journal.append_many(list(also or []) + [("mission", None, event)])
+        if then is not None:
+            then()
         self.mission, self.mission_reason = state, reason
         log.info("mission %s: %s", state, reason)
         if ending:

@@ -200,6 +200,47 @@ def test_a_journal_failure_sends_nothing_and_is_raised(tmp_path):
         rig.journal.close()
 
 
+@pytest.mark.parametrize("change", [{"max_steps": 2}, {"max_steps": 3}, {"max_steps": 9},
+                                    {"criterion": "posterior-e"}, {"covariance_budget": 0.5},
+                                    {"max_steps": 2, "criterion": "posterior-e"}])
+def test_a_config_change_whose_journal_write_fails_changes_nothing(tmp_path, change):
+    """A run-time config change is journaled before anything changes: with the real journal
+    refusing its row (a trigger that RAISEs on the file, the writer's own transaction
+    failing), the change raises JournalError and the config, the vehicle's phase, the
+    mission and the counters are as they were, for a budget lowered below or to the steps
+    done (which would complete the mission), raised, or any other key; once the file takes
+    the row again the same change applies."""
+    path = tmp_path / "j.db"
+    rig = OneRover(path)
+    try:
+        for _ in range(3):
+            rig.step()
+        core, vs = rig.core, rig.core.vehicles[1]
+
+        def state():
+            return (core.config, core.mission, core.mission_reason, vs.phase, vs.steps, vs.target,
+                    dict(core.counters), len(rig.out.sent), rig.journal.deferred)
+
+        before, rows = state(), _durable(path)
+        with sqlite3.connect(str(path)) as db:
+            db.execute("CREATE TRIGGER no_config BEFORE INSERT ON events WHEN NEW.kind = 'config' "
+                       "BEGIN SELECT RAISE(ABORT, 'no room for a config row'); END")
+        with pytest.raises(JournalError, match="no room for a config row"):
+            core.change_config(change)
+        assert state() == before and _durable(path) == rows
+        rig.step()   # the service goes on as it was (another step, planned with the old config)
+        assert vs.steps == before[4] + 1 and core.mission == "running" and core.config == before[0]
+        with sqlite3.connect(str(path)) as db:
+            db.execute("DROP TRIGGER no_config")
+        core.change_config(change)
+        assert all(getattr(core.config, k) == v for k, v in change.items()), core.config
+        lowered = change.get("max_steps", 9) <= vs.steps
+        assert core.mission == ("completed" if lowered else "running"), core.mission_status()
+        assert vs.phase == ("done" if lowered else "moving") and core.counters["config.changes"] == 1
+    finally:
+        rig.journal.close()
+
+
 def test_service_worker_stops_on_a_journal_failure(tmp_path):
     """Fail-stop in the daemon: a journal failure ends the worker (it is reported, not
     swallowed as a rejected input), and the watchdog then silences the heartbeat."""
