@@ -343,7 +343,7 @@ class ServiceApi:
         return {
             "mission": self.mission_status(),
             "config": self.config.runtime_dict(),
-            "vehicles": {v: vs.to_dict(now) for v, vs in self.vehicles.items()},
+            "vehicles": {v: vs.to_dict(now, self.heard_at(vs)) for v, vs in self.vehicles.items()},
             "estimate": None if snap is None else {
                 "step": snap.step, "observable": snap.observable, "reason": snap.reason,
                 "source": None if snap.source is None else [float(c) for c in snap.source],

@@ -481,9 +481,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if self._suppressed:
             self.publish_suppressed()
         for vs in self.vehicles.values():
-            # its last heartbeat's arrival (the transport's stamp), not when the worker took it:
-            # a heartbeat that queued behind a backlog was heard when it arrived
-            heard = None if vs.hb_wall is None else self.heard.get(vs.vehicle, vs.hb_wall)
+            # its last heartbeat's arrival, not when the worker took it: a heartbeat that queued
+            # behind a backlog was heard when it arrived
+            heard = self.heard_at(vs)
             if heard is not None and vs.link not in (Link.LOST, Link.REBOOTED) and \
                     self._waited(heard, now) > self.config.heartbeat_timeout:
                 vs.link, vs.configure_commands, vs.lost_heard = Link.LOST, 0, heard

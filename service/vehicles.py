@@ -427,11 +427,13 @@ class VehicleState:
             return None   # it stood still over the gap: where it was is where it is
         return before, after
 
-    def to_dict(self, now: float) -> dict[str, Any]:
+    def to_dict(self, now: float, heard: float | None) -> dict[str, Any]:
+        """Its ``service/state`` entry at clock s ``now``; ``heard``: when its autopilot's
+        heartbeat last arrived (:meth:`VehicleControl.heard_at`)."""
         return {
             "link": self.link, "phase": self.phase, "control": self.control, "control_reason": self.control_reason,
             "mode": self.mode, "armed": self.armed,
-            "heartbeat_age": None if self.hb_wall is None else round(now - self.hb_wall, 3),
+            "heartbeat_age": None if heard is None else round(now - heard, 3),
             "steps": self.steps, "target": self.target, "heading": self.heading,
             "position": list(self.telemetry[-1][1:]) if self.telemetry else None,
             "poses": len(self.pose_times) if self.pose_times is not None else 0,
@@ -446,6 +448,13 @@ class VehicleState:
 class VehicleControl:
     """The link and mission controller (mixed into ServiceCore; uses its vehicles,
     journal, estimator, outputs and encoder)."""
+
+    def heard_at(self, vs: VehicleState) -> float | None:
+        """Clock s the vehicle's autopilot's heartbeat last arrived: the transport's stamp
+        (:attr:`ServiceCore.heard`, made before the heartbeat queues, whatever the backlog),
+        or when the worker took it where nothing stamps it (a core driven directly); None
+        before the worker has taken one. The link's liveness and ``heartbeat_age`` alike."""
+        return None if vs.hb_wall is None else self.heard.get(vs.vehicle, vs.hb_wall)
 
     def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False) -> None:
         """A parsed MAVLink message from ``vehicle``'s link: counted by type, then its

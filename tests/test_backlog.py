@@ -323,3 +323,48 @@ def test_while_behind_no_command_starts_and_silence_counts_from_the_catch_up(tmp
 
 if __name__ == "__main__":
     flood_process(sys.argv[1], float(sys.argv[2]), float(sys.argv[3]))
+
+
+def test_state_ages_the_heartbeat_from_its_arrival_not_from_when_a_stuck_worker_took_it(tmp_path):
+    """The worker stuck on its journal writer (SIGSTOP) while the SITL rover's heartbeats
+    arrive, then stop: once it runs again and takes the heartbeats that queued meanwhile,
+    ``service/state``'s ``heartbeat_age`` counts from the last one's arrival, as the link's
+    liveness does, not from when the worker took it."""
+    import os
+    import signal
+
+    pair = open_pair()
+    # a long heartbeat_timeout: the silence is not a lost link, only an age to report
+    config = ServiceConfig(vehicles=(1,), max_steps=0, candidates=36, journal=str(tmp_path / "j.db"),
+                           heartbeat_timeout=60.0)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=False), session=pair.b)
+    silence = 4.0
+    try:
+        with Service(config, session=pair.a) as svc:
+            sitl.start()
+            vs = svc.core.vehicles[1]
+            assert wait_until(lambda: vs.hb_wall is not None and vs.link != "waiting", 30), vs.link
+            pid = svc.journal.writer_pid
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                # a config change is journaled before it applies: the worker waits on the writer
+                pair.b.get(keys.service_queryable("robustloc", "config"), payload=b'{"candidates": 90}', timeout=1.0)
+                assert wait_until(lambda: not svc.worker_alive(), 10 + daemon.WATCHDOG)
+                stuck = svc._heard[1]
+                assert wait_until(lambda: svc._heard[1] > stuck, 10), "no heartbeat arrived while it was stuck"
+                sitl.stop()   # its heartbeats stop
+                assert wait_until(lambda: time.monotonic() - svc._heard[1] > silence, 2 * silence + 10)
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            resumed = time.monotonic()
+            arrived = svc._heard[1]
+            assert wait_until(lambda: svc._refreshed > resumed and svc._queue.empty() and vs.hb_wall >= resumed, 30)
+            state = query_json(pair.b, keys.service_queryable("robustloc", "state"))
+            took = vs.hb_wall
+    finally:
+        pair.b.close()
+        pair.a.close()
+    v = state["vehicles"]["1"]
+    assert v["link"] in ("configuring", "ready") and svc._heard[1] == arrived, (v, arrived)   # not lost
+    # the snapshot was made after the worker took it (took >= resumed) and after it arrived
+    assert v["heartbeat_age"] >= resumed - arrived > silence, (v["heartbeat_age"], resumed - arrived, took - arrived)

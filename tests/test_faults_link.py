@@ -312,7 +312,7 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
             vs = svc.core.vehicles[1]
             # driven, and its destination reported (the SITL's SRn_EXT_STAT stream)
             assert wait_until(lambda: vs.steps >= 3 and svc.core.counters["mavlink.POSITION_TARGET_GLOBAL_INT"] > 0,
-                              30), vs.to_dict(0.0)
+                              30), vs.to_dict(0.0, None)
             rig.proxy.cut()
             assert wait_until(lambda: vs.link == "lost", 25)
             station_command(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
@@ -324,7 +324,7 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
             assert rover.mode == GUIDED and rover.armed
             sent = len(rig.targets)
             rig.proxy.reopen()
-            assert wait_until(lambda: vs.control == "paused-by-operator", 30), (vs.to_dict(0.0), svc.core.counters)
+            assert wait_until(lambda: vs.control == "paused-by-operator", 30), (vs.to_dict(0.0, None), svc.core.counters)
             if cache is None:
                 assert "left GUIDED/armed (mode 0, armed True)" in vs.control_reason, vs.control_reason
             else:

@@ -478,7 +478,7 @@ def test_a_manual_and_disarm_while_the_link_was_lost_pause_the_sitl_rover_once_i
             rig.sitl.start()
             assert station.wait_heartbeat(timeout=10)
             vs = svc.core.vehicles[1]
-            assert wait_until(lambda: vs.steps >= 2, 30), vs.to_dict(0.0)
+            assert wait_until(lambda: vs.steps >= 2, 30), vs.to_dict(0.0, None)
             rig.proxy.cut()
             assert wait_until(lambda: vs.link == "lost", 25)
             station_command(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
@@ -486,7 +486,7 @@ def test_a_manual_and_disarm_while_the_link_was_lost_pause_the_sitl_rover_once_i
             sent = (len(rig.targets), svc.core.counters["command.set_mode"], svc.core.counters["command.arm"])
             rig.proxy.reopen()
             assert wait_until(lambda: vs.control == "paused-by-operator", 30), \
-                (vs.to_dict(0.0), dict(svc.core.counters))
+                (vs.to_dict(0.0, None), dict(svc.core.counters))
             assert vs.control_reason == ("left GUIDED/armed (mode 0, armed False) without a command of the service "
                                          "while its link was lost"), vs.control_reason
             assert svc.core.counters["vehicle.boot_like_change"] == 1   # judged by its clock
