@@ -116,14 +116,38 @@ def encode(mav: M.MAVLink, vehicle: int, cmd: Command) -> Any:
     raise TypeError(f"not an autopilot command: {cmd!r}")
 
 
+#: the component a vehicle's autopilot sends from: ArduPilot's (fixed) and PX4's (its default)
+AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
+#: HEARTBEAT types of what is no vehicle's autopilot, whatever component it sends from: a
+#: ground station, a companion computer, a gimbal, a camera, a peripheral
+NOT_AUTOPILOT_TYPES = frozenset((
+    M.MAV_TYPE_GCS, M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_TYPE_GIMBAL, M.MAV_TYPE_CAMERA, M.MAV_TYPE_ADSB,
+    M.MAV_TYPE_ODID, M.MAV_TYPE_OSD, M.MAV_TYPE_SERVO, M.MAV_TYPE_BATTERY, M.MAV_TYPE_CHARGING_STATION,
+    M.MAV_TYPE_FLARM, M.MAV_TYPE_IMU, M.MAV_TYPE_GPS, M.MAV_TYPE_WINCH, M.MAV_TYPE_GRIPPER,
+    M.MAV_TYPE_PARACHUTE, M.MAV_TYPE_ILLUMINATOR, M.MAV_TYPE_LOG))
+
+
+def from_autopilot(msg: Any, vehicle: int) -> bool:
+    """``msg`` is the autopilot's of system ``vehicle``, what the vehicle's state is taken
+    from (its heartbeat's mode and arming, positions, clock, acks, reported target, origin,
+    status text): from that system id and AUTOPILOT_COMPONENT, and a HEARTBEAT only if it
+    says it is an autopilot's (its autopilot not MAV_AUTOPILOT_INVALID, its type not
+    NOT_AUTOPILOT_TYPES). Anything else on the vehicle's system id is not: a companion
+    computer, a gimbal, a camera, a ground station given the vehicle's id, a second
+    autopilot on another component."""
+    if msg.get_srcSystem() != vehicle or msg.get_srcComponent() != AUTOPILOT_COMPONENT:
+        return False
+    return msg.get_type() != "HEARTBEAT" or (msg.autopilot != M.MAV_AUTOPILOT_INVALID
+                                             and msg.type not in NOT_AUTOPILOT_TYPES)
+
+
 @dataclass(frozen=True)
 class Heartbeat:
-    """custom_mode (ArduPilot mode number), armed, and whether it came from the autopilot
-    component (other components of the vehicle also send heartbeats)."""
+    """custom_mode (ArduPilot mode number), armed. Whether it is the vehicle's is
+    :func:`from_autopilot`'s to say (other components of the vehicle send heartbeats too)."""
 
     custom_mode: int
     armed: bool
-    from_autopilot: bool
 
 
 @dataclass(frozen=True)
@@ -278,8 +302,7 @@ def decode(msg: Any) -> Telemetry | None:
     """The telemetry value of a pymavlink message, or None for a type the service ignores."""
     kind = msg.get_type()
     if kind == "HEARTBEAT":
-        return Heartbeat(int(msg.custom_mode), bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED),
-                         msg.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1)
+        return Heartbeat(int(msg.custom_mode), bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED))
     if kind == "LOCAL_POSITION_NED":
         return LocalPosition(msg.time_boot_ms / 1000.0, float(msg.x), float(msg.y))
     if kind == "ATTITUDE":

@@ -683,7 +683,7 @@ class Service:
         """A message of ``vehicle``'s link: its autopilot's heartbeat is noted as heard now,
         before it queues, so a heartbeat waiting behind a burst of bearings still keeps the
         link alive (ServiceCore.tick); then it goes to the worker like every input."""
-        if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == vehicle and autopilot.decode(msg).from_autopilot:
+        if msg.get_type() == "HEARTBEAT" and autopilot.from_autopilot(msg, vehicle):
             self._heard[vehicle] = time.monotonic()
         self._enqueue(("mavlink", vehicle, msg, self.links[vehicle].late))
 

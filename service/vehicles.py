@@ -291,6 +291,8 @@ class VehicleState:
     suspect: list = field(default_factory=list)   # (Bearing, Unix stamp) that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
+    #: components on its system id that are not its autopilot (VehicleControl._other_component)
+    other_components: set = field(default_factory=set)
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
 
@@ -438,7 +440,7 @@ class VehicleState:
             "position": list(self.telemetry[-1][1:]) if self.telemetry else None,
             "poses": len(self.pose_times) if self.pose_times is not None else 0,
             "origin": None if self.origin is None else list(self.origin),
-            "other_systems": sorted(self.other_systems),
+            "other_systems": sorted(self.other_systems), "other_components": sorted(self.other_components),
             "configure_commands": self.configure_commands, "moves_without_bearing": self.blind_moves,
             "status_text": self.status_text,
         }
@@ -468,15 +470,17 @@ class VehicleControl:
         if vs is None:
             self.counters["mavlink.unknown_vehicle"] += 1
             return
-        if msg.get_srcSystem() == vehicle:
-            vs.catching_up = late
-            if late:
-                self.counters["mavlink.late"] += 1
         if msg.get_srcSystem() != vehicle:
             self.counters["mavlink.wrong_system"] += 1
             if len(vs.other_systems) < MAX_OTHER_SYSTEMS:   # shown while the service waits for it
                 vs.other_systems.add(msg.get_srcSystem())
             return
+        if not autopilot.from_autopilot(msg, vehicle):
+            self._other_component(vs, msg)
+            return
+        vs.catching_up = late
+        if late:
+            self.counters["mavlink.late"] += 1
         self.counters[f"mavlink.{msg.get_type()}"] += 1
         tm = autopilot.decode(msg)
         if isinstance(tm, Heartbeat):
@@ -484,11 +488,9 @@ class VehicleControl:
         elif isinstance(tm, LocalPosition):
             self._on_position(vs, tm, now)
         elif isinstance(tm, Attitude):
-            if vs.link != Link.REBOOTED and tm.time < vs.newest_time - ATTITUDE_CLOCK_BACK and \
-                    msg.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1:
+            if vs.link != Link.REBOOTED and tm.time < vs.newest_time - ATTITUDE_CLOCK_BACK:
                 # its clock far behind its position's: ArduPilot sends ATTITUDE from its boot, but
                 # LOCAL_POSITION_NED only once its EKF has an origin, so a reboot shows here first
-                # (the autopilot's own: a gimbal or companion on its system id has a clock of its own)
                 self.counters["mavlink.attitude_clock_back"] += 1
                 self._clock_back(vs, tm.time, now)
             if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:
@@ -541,6 +543,28 @@ class VehicleControl:
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
             vs.status_text = tm.text   # e.g. ArduPilot's "PreArm: ..." while it refuses to arm
+
+    def _other_component(self, vs: VehicleState, msg: Any) -> None:
+        """A message on the vehicle's system id that is not its autopilot's
+        (:func:`autopilot.from_autopilot`: a companion computer, a gimbal, a camera, a ground
+        station or a second autopilot on another component, each with a clock, a position
+        and a mode of its own; or a heartbeat of the autopilot's component that says it is no
+        autopilot): nothing of the vehicle's state is taken from it. Counted
+        (``mavlink.other_component``); the first of each component is refused with its
+        reason on diagnostics, and the component shown in ``service/state``
+        (``other_components``)."""
+        self.counters["mavlink.other_component"] += 1
+        comp = msg.get_srcComponent()
+        if comp in vs.other_components or len(vs.other_components) >= MAX_OTHER_SYSTEMS:
+            return
+        vs.other_components.add(comp)
+        if comp == autopilot.AUTOPILOT_COMPONENT:
+            why = (f"a HEARTBEAT of component {comp} that is no autopilot's (type {msg.type}, autopilot "
+                   f"{msg.autopilot}): not taken as the vehicle's")
+        else:
+            why = (f"{msg.get_type()} of component {comp}, not its autopilot's ({autopilot.AUTOPILOT_COMPONENT}): "
+                   "that component's messages are not taken as the vehicle's state")
+        self.reject("mavlink", f"vehicle {vs.vehicle}: {why}")
 
     def handle_other_station(self, vehicle: int, msg: Any) -> None:
         """A message another node (not the service) sent to ``vehicle`` on its command key:
@@ -671,8 +695,6 @@ class VehicleControl:
                                                        RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)))
 
     def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float) -> None:
-        if not hb.from_autopilot:
-            return
         vehicle = vs.vehicle
         arrived = self.heard.get(vehicle)
         if vs.link == Link.LOST and arrived is not None and vs.lost_heard is not None and arrived <= vs.lost_heard:
