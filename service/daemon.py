@@ -510,6 +510,9 @@ class Service:
         others = "".join(f" (frames of system {', '.join(map(str, vehicles[v]['other_systems']))} come on vehicle "
                          f"{v}'s key: is its SYSID_THISMAV {v}?)" for v in waiting
                          if vehicles.get(v, {}).get("other_systems"))
+        others += "".join(f" (frames of component {', '.join(map(str, vehicles[v]['other_components']))} of system "
+                          f"{v} come, none of them its autopilot's)" for v in waiting
+                          if vehicles.get(v, {}).get("other_components"))
         return (f"waiting for the heartbeat of vehicle{'s' if len(waiting) > 1 else ''} "
                 f"{', '.join(map(str, waiting))} on {', '.join(keys.mavlink_out(p, v) for v in waiting)}{others}; "
                 f"zenoh {self.zenoh_where}; connected to {len(info.peers_zid())} peer(s), "

@@ -206,6 +206,8 @@ def test_other_components_on_the_vehicles_system_id_are_never_taken_as_the_vehic
             assert wait_until(lambda: c["mavlink.other_component"] >= 3 * 16, 20), dict(c)
             vs = svc.core.vehicles[1]
             assert vs.link == "waiting" and vs.first_position is None and vs.origin is None, vs.link
+            assert wait_until(lambda: "frames of component 1, 2, 154, 190, 191 of system 1 come, none of them its "
+                              "autopilot's" in (svc.waiting_report() or ""), 10), svc.waiting_report()
             with sitl:
                 assert svc.wait(timeout=90), svc.core.mission_status()
                 ours = sitl.state()
