@@ -278,6 +278,9 @@ class BearingIntake:
         position interpolated between the two (:meth:`VehicleState.belief_at`), which is
         within :func:`interpolation_error` of where the vehicle was, given ``max_acceleration``;
         it is refused when that bound exceeds what the bearing can tell (:meth:`_pose_slack`).
+        One that comes late (older than the vehicle's newest pose) goes onto the pose at or
+        before its time instead (:meth:`_stage`): the distance from there to the
+        interpolated position is added to the bound.
         A vehicle that moved no farther than its arrival tolerance across the gap is where the
         service holds it to be at a target (a parked rover's EKF jitter): placed as usual.
         Counted (``bearing.in_telemetry_gap``; a bridged one ``bearing.gap_bridged``), said on
@@ -293,8 +296,16 @@ class BearingIntake:
         if moved <= self._tolerance():
             return False   # it stood still over the gap: where it was is where it is
         error = interpolation_error(self.config.max_acceleration, since, until)
-        slack = self._pose_slack(b, vs.belief_at(b.time))
-        if error <= slack:
+        at = vs.belief_at(b.time)
+        back, tk = 0.0, None
+        if b.time < vs.pose_times[-1] - 1e-9:
+            # late: it goes onto the pose at or before its time (_stage), not onto the
+            # interpolated position: off by as much more as that pose is from it
+            tk = float(vs.pose_times[vs.pose_at(b.time)])
+            pk = vs.belief_at(tk)
+            back = math.hypot(pk[0] - at[0], pk[1] - at[1])
+        slack = self._pose_slack(b, at)
+        if error + back <= slack:
             self.counters["bearing.gap_bridged"] += 1
             return False
         self.counters["bearing.in_telemetry_gap"] += 1
@@ -302,6 +313,8 @@ class BearingIntake:
         vs.gap_wall = self.clock()
         off = ("no max_acceleration is set" if math.isinf(error) else
                f"between them it may be {error:.3g} m off (max_acceleration {self.config.max_acceleration:g} m/s²)")
+        if tk is not None:
+            off += f", and the pose at {_seconds(tk)} s it would go onto (it came late) is {back:.3g} m from there"
         self._refuse_bearing(b.vehicle,
             f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s falls in a "
             f"{_seconds(t1 - t0, 1)} s gap of its telemetry ({_seconds(t0)} s to {_seconds(t1)} s, "

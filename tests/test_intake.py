@@ -583,3 +583,45 @@ def test_the_telemetry_period_is_computed_once_per_sample_and_not_for_a_bearing_
         assert len(list(journal.events(("bearing",)))) == 39 and calls == []
     finally:
         journal.close()
+
+
+def test_a_late_bearing_in_a_gap_is_judged_by_the_pose_it_goes_onto_not_the_interpolation(tmp_path):
+    """A rover driving 1 m/s with LOCAL_POSITION_NED at 4 Hz; the samples of 4.25-4.75 s are
+    lost (a 1 s gap, 1 m driven). Bearings at 4.0 s and 5.0 s make poses there; then one
+    stamped 4.6 s comes late (within the reorder window): the interpolation between the
+    samples around it is within 1 m/s² x 0.6 s x 0.4 s / 2 = 12 cm of where the rover was
+    (under the 20 cm tolerance), but a late bearing goes onto the existing pose at or before
+    its time (4.0 s, 60 cm back), not onto the interpolated position: judged by that, it is
+    refused. One at 4.1 s (within the vehicle's cadence, no gap) still goes onto the pose of
+    4.0 s, as before."""
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    journal = Journal(config.journal)
+    core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+    mav = _mav(1)
+
+    def bearing(t: float, seq: int) -> None:
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=0.5 + 0.01 * seq, frame="world", sigma=1e-3,
+                                               seq=seq).to_bytes(), 10.0)
+        core.flush(10.0)
+
+    try:
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        for k in range(17):
+            t = 1.0 + 0.25 * k
+            if not 4.1 < t < 4.9:   # 4.25, 4.5, 4.75 lost
+                core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), t - 1.0, 0.0,
+                                                                                  0, 1.0, 0, 0)), 10.0)
+        bearing(4.0, 1)
+        bearing(5.0, 2)
+        vs = core.vehicles[1]
+        assert [float(t) for t in vs.pose_times][-2:] == [4.0, 5.0]
+        bearing(4.6, 3)   # late: in the gap, and the pose at or before it is 0.6 m back
+        bearing(4.1, 4)   # late, within the cadence: the pose of 4.0 s, 0.1 m back (as it always was)
+        rows = [e.payload for e in journal.events(("bearing",))]
+        assert [p["seq"] for p in rows] == [1, 2, 4], rows
+        assert _gap_refusals(core) == 1 and core.counters.get("bearing.gap_bridged", 0) == 0
+        reason = core.rejections[-1].reason
+        assert "seq 3" in reason and "the pose at 4.000 s it would go onto (it came late) is 0.6 m from there" in reason, reason
+    finally:
+        journal.close()
