@@ -274,7 +274,7 @@ class BearingIntake:
         (+ HOLD_LEAD: :func:`_reach`, what a bearing may lead the sample it goes onto by) and a
         later one has come: the samples between were lost on the way (a radio link's losses, a
         stall past Zenoh's lease through a bridge that caches nothing, the service's own
-        restart: :attr:`VehicleState.anchor`) and never come. The bearing goes onto the
+        restart: :attr:`VehicleState.anchors`) and never come. The bearing goes onto the
         position interpolated between the two (:meth:`VehicleState.belief_at`), which is
         within :func:`interpolation_error` of where the vehicle was, given ``max_acceleration``;
         it is refused when that bound exceeds what the bearing can tell (:meth:`_pose_slack`).
@@ -289,8 +289,8 @@ class BearingIntake:
         if before is None or after is None:   # newer than every sample, or older than all: no gap
             return False
         since, until = b.time - before[0], after[0] - b.time
-        if before is not vs.anchor and since <= _reach(vs):
-            return False   # the vehicle's own cadence: no sample lost (the anchor is no sample of it)
+        if not any(before is a for a in vs.anchors) and since <= _reach(vs):
+            return False   # the vehicle's own cadence: no sample lost (an anchor is no sample of it)
         (t0, x0, y0), (t1, x1, y1) = before, after
         moved = math.hypot(x1 - x0, y1 - y0)
         if moved <= self._tolerance():

@@ -338,7 +338,7 @@ class Recovery:
             sample = plan_from.get(str(vs.vehicle))
             if sample is not None:
                 known.append(tuple(float(c) for c in sample[:3]))
-            vs.anchor = max(known, default=None)
+            vs.anchors = tuple(sorted(set(known)))
         for v, p in last_plans.items():
             self.last_plan[v] = Plan.from_dict(p)
         for vs in self.vehicles.values():

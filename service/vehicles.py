@@ -215,8 +215,8 @@ class VehicleState:
     status_text: str = ""   # the autopilot's latest STATUSTEXT (at most 50 characters)
     telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
     #: (t s, x, y) where the vehicle was before its first live telemetry sample, just after a
-    #: restart of ours: the newest journaled pose or planning sample; None: not restarted
-    anchor: tuple[float, float, float] | None = None
+    #: restart of ours, oldest first: its newest journaled pose and planning sample; () not restarted
+    anchors: tuple = ()
     #: (the newest telemetry sample it was computed at, telemetry_period()): a cache
     _period: tuple = (None, 0.0)
     yaw: float = 0.0
@@ -422,14 +422,24 @@ class VehicleState:
         """The telemetry samples (t s, x, y) around vehicle time ``t``: the newest at or before
         it and the one after that (None where there is none), scanned from the newest end
         (bearings are nearly always recent, so O(1)). Before the first live sample after a
-        restart, the :attr:`anchor` is the one before it."""
+        restart, the :attr:`anchors` older than it are samples too."""
         after = None
         for s in reversed(self.telemetry):
             if s[0] <= t + 1e-9:
                 return s, after
             after = s
-        a = self.anchor
-        return (a if a is not None and a[0] <= t + 1e-9 else None), after
+        for a in reversed(self.anchors):
+            if after is not None and a[0] >= after[0]:
+                continue   # not older than the live telemetry: the vehicle's own samples say more
+            if a[0] <= t + 1e-9:
+                return a, after
+            after = a
+        return None, after
+
+    @property
+    def anchor(self) -> tuple[float, float, float] | None:
+        """The newest of the :attr:`anchors` (None: not restarted)."""
+        return self.anchors[-1] if self.anchors else None
 
     def belief_at(self, t: float) -> tuple[float, float] | None:
         """Believed (x, y) at vehicle time t: between two samples (:meth:`samples_around`)

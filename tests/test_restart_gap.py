@@ -108,3 +108,45 @@ def test_bearings_between_the_journals_newest_pose_and_the_first_live_sample_are
             core.flush(20.0)
         assert core.counters["bearing.in_telemetry_gap"] == 2
         assert [e.payload["time"] for e in journal.events(("bearing",))][-4:] == [8.15, 8.4, 8.65, 8.9]
+
+
+def test_a_bearing_between_the_newest_pose_and_the_newer_planning_sample_is_placed_between_them(tmp_path):
+    """The journal's newest pose is at 5.0 s (4 m) and its last update planned the rover from
+    the telemetry sample of 5.25 s (4.25 m; what a flush journals with the update, written
+    here as the flush writes it, for a rover the service planned from that sample). Both are
+    where the rover was; a bearing stamped 5.1 s, between them, comes from the sensor's cache
+    after the restart, then the first live sample, at 8.0 s (7 m). It is placed between the
+    pose and the planning sample (4.1 m), not onto the first live sample (7 m: no known
+    position at or before it was taken for none)."""
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "live.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    mav = _mav(1)
+    seq = 0
+    with Journal(config.journal) as journal:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        for k in range(18):
+            t = 1.0 + 0.25 * k
+            _position(core, mav, t)
+            if 1.0 < t <= 5.0:
+                seq += 1
+                _bearing(core, t, seq)
+            core.flush(10.0)
+        assert float(core.vehicles[1].pose_times[-1]) == 5.0 and core.vehicles[1].telemetry[-1] == (5.25, 4.25, 0.0)
+        journal.append_many([("update", None, {"bearings": 0, "plan_from": {"1": list(core.vehicles[1].telemetry[-1])}})])
+        with sqlite3.connect(f"file:{journal.path}?mode=ro", uri=True) as a, \
+                sqlite3.connect(tmp_path / "killed.db") as b:
+            a.backup(b)
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "killed.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    with Journal(config.journal) as journal:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 20.0)
+        before = len(list(journal.events(("bearing",))))
+        seq += 1
+        _bearing(core, 5.1, seq)
+        _position(core, mav, 8.0)
+        core.flush(20.0)
+        odometry = {e.payload["time"]: e.payload["belief"] for e in journal.events(("odometry",))}
+        placed = [e.payload for e in journal.events(("bearing",))][before:]
+        assert [p["time"] for p in placed] == [5.1], (placed, core.rejections[-1:])
+        assert odometry[5.1] == pytest.approx([_rover_x(5.1), 0.0], abs=1e-9), odometry[5.1]
