@@ -143,7 +143,7 @@ def _components_frames(t_ms: int) -> list[bytes]:
     0, at positions and modes that are not the rover's): a companion computer (191) with
     everything the service takes as a vehicle's state, a gimbal (154), a second
     autopilot-like component (2: a rover's heartbeat, MANUAL disarmed, and positions), a
-    ground station given system id 1 (190, MAVProxy's component), and a heartbeat of
+    ground station given system id 1 (190, MAV_COMP_ID_MISSIONPLANNER; MAVProxy's default is 230), and a heartbeat of
     component 1 that says it is a ground station's."""
     from robustloc.bridges.mavlink_link import new_mavlink
 
