@@ -5,7 +5,7 @@ short history; a bearing stamped ``t`` (s, vehicle clock) is attached to the bel
 ``t`` (interpolated between the samples around it): a new pose (odometry step from the
 last pose) when the vehicle moved, else the last pose. A bearing newer than the newest
 telemetry is held until telemetry reaches its time (Zenoh keys are not ordered against
-each other); an older one within ``reorder_window`` s is attached to the pose at its
+each other); an older one within ``reorder_window`` s is attached to the existing pose nearest its
 time; older than that it is refused with a counted reason. Bearings before a vehicle's
 first position wait (``early``), and those that come while its telemetry is behind its
 newest sample (a possible reboot) wait as ``suspect`` until that resolves. One whose time
@@ -237,14 +237,15 @@ class BearingIntake:
         (odometry step if the vehicle moved, then the bearing); :meth:`flush` makes them
         durable in one transaction and only then applies them. ``key``: its
         :func:`bearing_key`, if the caller has it. One whose time falls in a gap of the
-        vehicle's telemetry that cannot be bridged is refused instead (:meth:`_refuse_in_gap`)."""
-        if self._refuse_in_gap(vs, b):
+        vehicle's telemetry that cannot be bridged is refused instead (:meth:`_refuse_in_gap`),
+        and so is a late one whose pose is too far from where it was taken (:meth:`_late_pose`)."""
+        late = self._late_pose(vs, b)
+        if self._refuse_in_gap(vs, b, late) or self._refuse_late(vs, b, late):
             return
         v = vs.vehicle
         vs.bearings_refused, vs.bearing_refusal = 0, ""
-        if b.time < vs.pose_times[-1] - 1e-9:
-            # late but within the window: the pose at its time
-            k = vs.pose_at(b.time)
+        if late is not None:
+            k = late[0]
         else:
             belief = vs.belief_at(b.time) or vs.belief
             last = vs.belief
@@ -268,7 +269,40 @@ class BearingIntake:
                     self.config.reorder_window)
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
 
-    def _refuse_in_gap(self, vs: VehicleState, b: Bearing) -> bool:
+    def _late_pose(self, vs: VehicleState, b: Bearing) -> tuple[int, float, float] | None:
+        """For a late bearing (older than the vehicle's newest pose, within the reorder
+        window): the pose it goes onto, the existing one nearest its time (the graph's poses
+        are a chain in time: none is inserted), that pose's time, and its distance (m) from
+        where the vehicle was at the bearing's time (:meth:`VehicleState.belief_at`). None
+        for one at or after the newest pose (a pose of its own, where it was taken)."""
+        if b.time >= vs.pose_times[-1] - 1e-9:
+            return None
+        k, pk = vs.pose_near(b.time)
+        tk = float(vs.pose_times[k])
+        at = vs.belief_at(b.time)
+        if pk is None or at is None:   # a pose older than any kept: nothing tells how far
+            return k, tk, 0.0
+        return k, tk, math.hypot(pk[0] - at[0], pk[1] - at[1])
+
+    def _refuse_late(self, vs: VehicleState, b: Bearing, late: tuple[int, float, float] | None) -> bool:
+        """Refuse a late bearing (:meth:`_late_pose`) whose pose is farther from where the
+        vehicle was at its time than the bearing can tell (:meth:`_pose_slack`): a second
+        sensor's bearing 0.1 s older than the newest pose went onto the pose before it, which
+        may be any age (the previous bearing's). Counted (``bearing.late_off_pose``)."""
+        if late is None or late[2] <= self._tolerance():
+            return False
+        k, tk, back = late
+        slack = self._pose_slack(b, vs.belief_at(b.time))
+        if back <= slack:
+            return False
+        self.counters["bearing.late_off_pose"] += 1
+        self._refuse_bearing(b.vehicle,
+            f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s came late (its newest "
+            f"pose is at {_seconds(float(vs.pose_times[-1]))} s): the pose nearest its time, at {_seconds(tk)} s, "
+            f"is {back:.3g} m from where it was, more than the {slack:.3g} m its bearing tells: refused")
+        return True
+
+    def _refuse_in_gap(self, vs: VehicleState, b: Bearing, late: tuple[int, float, float] | None = None) -> bool:
         """Refuse ``b`` when its time falls in a gap of the vehicle's telemetry that its pose
         cannot be bridged across. A gap: the sample before it is older than a telemetry period
         (+ HOLD_LEAD: :func:`_reach`, what a bearing may lead the sample it goes onto by) and a
@@ -278,9 +312,8 @@ class BearingIntake:
         position interpolated between the two (:meth:`VehicleState.belief_at`), which is
         within :func:`interpolation_error` of where the vehicle was, given ``max_acceleration``;
         it is refused when that bound exceeds what the bearing can tell (:meth:`_pose_slack`).
-        One that comes late (older than the vehicle's newest pose) goes onto the pose at or
-        before its time instead (:meth:`_stage`): the distance from there to the
-        interpolated position is added to the bound.
+        One that comes late goes onto an existing pose instead (:meth:`_late_pose`): the
+        distance from there to the interpolated position is added to the bound.
         A vehicle that moved no farther than its arrival tolerance across the gap is where the
         service holds it to be at a target (a parked rover's EKF jitter): placed as usual.
         Counted (``bearing.in_telemetry_gap``; a bridged one ``bearing.gap_bridged``), said on
@@ -297,13 +330,9 @@ class BearingIntake:
             return False   # it stood still over the gap: where it was is where it is
         error = interpolation_error(self.config.max_acceleration, since, until)
         at = vs.belief_at(b.time)
-        back, tk = 0.0, None
-        if b.time < vs.pose_times[-1] - 1e-9:
-            # late: it goes onto the pose at or before its time (_stage), not onto the
-            # interpolated position: off by as much more as that pose is from it
-            tk = float(vs.pose_times[vs.pose_at(b.time)])
-            pk = vs.belief_at(tk)
-            back = math.hypot(pk[0] - at[0], pk[1] - at[1])
+        # late: it goes onto an existing pose, not onto the interpolated position: off by as
+        # much more as that pose is from it
+        _k, tk, back = late if late is not None else (None, None, 0.0)
         slack = self._pose_slack(b, at)
         if error + back <= slack:
             self.counters["bearing.gap_bridged"] += 1

@@ -312,17 +312,32 @@ class VehicleState:
     other_components: set = field(default_factory=set)
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
+    #: (x, y) believed at each of its newest HOT_ROWS poses, oldest first (the journal's
+    #: odometry events hold every one): where a late bearing goes (:meth:`pose_near`)
+    pose_beliefs: deque = field(default_factory=lambda: deque(maxlen=HOT_ROWS))
 
     def start_poses(self, t: float, belief, store=None) -> None:
         """The first pose: at vehicle time ``t`` s, believed at ``belief`` (x, y); ``store``:
         where the older pose times go (:class:`Rows`)."""
         self.pose_times, self.belief = Rows(np.array(float(t)), store), (float(belief[0]), float(belief[1]))
         self.first_pose_time = float(t)
+        self.pose_beliefs.clear()
+        self.pose_beliefs.append(self.belief)
 
     def add_pose(self, t: float, belief) -> None:
         """A new pose (an odometry step) at vehicle time ``t`` s, believed at ``belief``."""
         self.pose_times.append(float(t))
         self.belief = (float(belief[0]), float(belief[1]))
+        self.pose_beliefs.append(self.belief)
+
+    def pose_near(self, t: float) -> tuple[int, tuple[float, float] | None]:
+        """The pose nearest vehicle time ``t`` (the one at or before it, :meth:`pose_at`, or the
+        next) and its believed (x, y) (None for one older than the newest HOT_ROWS)."""
+        k = self.pose_at(t)
+        if k + 1 < len(self.pose_times) and self.pose_times[k + 1] - t < t - self.pose_times[k]:
+            k += 1
+        old = len(self.pose_times) - len(self.pose_beliefs)
+        return k, (self.pose_beliefs[k - old] if k >= old else None)
 
     def pose_at(self, t: float) -> int:
         """Index of the newest pose at or before vehicle time ``t`` (1 ns; 0 before the first).

@@ -590,10 +590,10 @@ def test_a_late_bearing_in_a_gap_is_judged_by_the_pose_it_goes_onto_not_the_inte
     lost (a 1 s gap, 1 m driven). Bearings at 4.0 s and 5.0 s make poses there; then one
     stamped 4.6 s comes late (within the reorder window): the interpolation between the
     samples around it is within 1 m/s² x 0.6 s x 0.4 s / 2 = 12 cm of where the rover was
-    (under the 20 cm tolerance), but a late bearing goes onto the existing pose at or before
-    its time (4.0 s, 60 cm back), not onto the interpolated position: judged by that, it is
-    refused. One at 4.1 s (within the vehicle's cadence, no gap) still goes onto the pose of
-    4.0 s, as before."""
+    (under the 20 cm tolerance), but a late bearing goes onto the existing pose nearest its
+    time (5.0 s, 40 cm on), not onto the interpolated position: judged by that, it is
+    refused (it went onto the pose of 4.0 s, 60 cm back). One at 4.1 s (within the
+    vehicle's cadence, no gap) goes onto the pose of 4.0 s, 10 cm back."""
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=2.0,
                            sigma_floor=0.0)
     journal = Journal(config.journal)
@@ -601,8 +601,8 @@ def test_a_late_bearing_in_a_gap_is_judged_by_the_pose_it_goes_onto_not_the_inte
     mav = _mav(1)
 
     def bearing(t: float, seq: int) -> None:
-        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=0.5 + 0.01 * seq, frame="world", sigma=1e-3,
-                                               seq=seq).to_bytes(), 10.0)
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=0.5 + 0.01 * seq, frame="world",
+                                               sigma=1e-3, seq=seq).to_bytes(), 10.0)
         core.flush(10.0)
 
     try:
@@ -622,6 +622,48 @@ def test_a_late_bearing_in_a_gap_is_judged_by_the_pose_it_goes_onto_not_the_inte
         assert [p["seq"] for p in rows] == [1, 2, 4], rows
         assert _gap_refusals(core) == 1 and core.counters.get("bearing.gap_bridged", 0) == 0
         reason = core.rejections[-1].reason
-        assert "seq 3" in reason and "the pose at 4.000 s it would go onto (it came late) is 0.6 m from there" in reason, reason
+        assert "seq 3" in reason, reason
+        assert "the pose at 5.000 s it would go onto (it came late) is 0.4 m from there" in reason, reason
+        assert rows[-1]["pose_index"] == len(vs.pose_times) - 2   # 4.1 s: the pose of 4.0 s
+    finally:
+        journal.close()
+
+
+def test_a_late_bearing_goes_onto_the_pose_nearest_its_time_or_is_refused_when_that_is_too_far(tmp_path):
+    """Two sensors on a rover driving 1 m/s, LOCAL_POSITION_NED at 4 Hz with none lost: a
+    camera's bearings at 3.0 s and 5.0 s make poses there; then a goniometer's, with more
+    latency, stamped 4.9 s (0.1 s older than the newest pose, within the reorder window):
+    it goes onto the pose of 5.0 s, 10 cm from where the rover was (it went onto the pose
+    at or before its time: 3.0 s, 1.9 m back). One stamped 4.0 s, 1 m from either pose,
+    is refused (``bearing.late_off_pose``) rather than put 1 m from where it was taken."""
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    journal = Journal(config.journal)
+    core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+    mav = _mav(1)
+
+    def bearing(t: float, seq: int, sensor: str) -> None:
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=0.5 + 0.01 * seq, frame="world",
+                                               sigma=1e-3, seq=seq, sensor=sensor).to_bytes(), 10.0)
+        core.flush(10.0)
+
+    try:
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        for k in range(21):
+            t = 1.0 + 0.25 * k
+            core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), t - 1.0, 0.0,
+                                                                              0, 1.0, 0, 0)), 10.0)
+        bearing(3.0, 1, "camera")
+        bearing(5.0, 2, "camera")
+        bearing(4.9, 3, "goniometer")
+        bearing(4.0, 4, "goniometer")
+        vs = core.vehicles[1]
+        times = [float(t) for t in vs.pose_times]
+        placed = {p["seq"]: times[p["pose_index"]] for p in (e.payload for e in journal.events(("bearing",)))}
+        assert placed == {1: 3.0, 2: 5.0, 3: 5.0}, placed
+        assert core.counters["bearing.late_off_pose"] == 1 and _gap_refusals(core) == 0
+        reason = core.rejections[-1].reason
+        assert "goniometer seq 4: timestamp 4.000 s came late" in reason and "at 3.000 s, is 1 m from where it " \
+            "was, more than the 0.2 m its bearing tells" in reason, reason
     finally:
         journal.close()

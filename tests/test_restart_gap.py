@@ -133,7 +133,8 @@ def test_a_bearing_between_the_newest_pose_and_the_newer_planning_sample_is_plac
                 _bearing(core, t, seq)
             core.flush(10.0)
         assert float(core.vehicles[1].pose_times[-1]) == 5.0 and core.vehicles[1].telemetry[-1] == (5.25, 4.25, 0.0)
-        journal.append_many([("update", None, {"bearings": 0, "plan_from": {"1": list(core.vehicles[1].telemetry[-1])}})])
+        sample = list(core.vehicles[1].telemetry[-1])
+        journal.append_many([("update", None, {"bearings": 0, "plan_from": {"1": sample}})])
         with sqlite3.connect(f"file:{journal.path}?mode=ro", uri=True) as a, \
                 sqlite3.connect(tmp_path / "killed.db") as b:
             a.backup(b)
