@@ -43,6 +43,34 @@ def _bearing(core: ServiceCore, t: float, seq: int) -> None:
                                            seq=seq).to_bytes(), 10.0)
 
 
+def _config(path) -> ServiceConfig:
+    return ServiceConfig(vehicles=(1,), journal=str(path), autostart=False, step=2.0, sigma_floor=0.0)
+
+
+def _live(tmp_path, samples: int, bearing_times, last_update=None) -> tuple[ServiceConfig, object, int]:
+    """The live service: LOCAL_POSITION_NED at 4 Hz from 1 s (``samples`` of them), after each
+    the bearings ``bearing_times(t)``, then a flush; ``last_update(core, journal)`` last. What
+    is durable is then copied as a kill leaves it (SQLite's backup API): the copy's config,
+    the rover's codec and the last bearing seq."""
+    mav, seq = _mav(1), 0
+    with Journal(str(tmp_path / "live.db")) as journal:
+        core = ServiceCore(_config(journal.path), journal, Outputs(), clock=lambda: 10.0)
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        for k in range(samples):
+            t = 1.0 + 0.25 * k
+            _position(core, mav, t)
+            for bt in bearing_times(t):
+                seq += 1
+                _bearing(core, bt, seq)
+            core.flush(10.0)
+        if last_update is not None:
+            last_update(core, journal)
+        with sqlite3.connect(f"file:{journal.path}?mode=ro", uri=True) as a, \
+                sqlite3.connect(tmp_path / "killed.db") as b:
+            a.backup(b)   # what is durable now: what a kill leaves
+    return _config(tmp_path / "killed.db"), mav, seq
+
+
 def test_bearings_between_the_journals_newest_pose_and_the_first_live_sample_are_placed_between_or_refused(
         tmp_path):
     """Live: LOCAL_POSITION_NED at 4 Hz from 1 s to 5 s, bearings 0.2 s before each sample
@@ -53,27 +81,10 @@ def test_bearings_between_the_journals_newest_pose_and_the_first_live_sample_are
     0.41 m and 1 m at 5.3 s and 6.0 s (refused, counted, health names them). Before, all
     four went onto the first live sample's position: the first on a new pose at 5.1 s
     believed at 7 m, the three others on that pose."""
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "live.db"), autostart=False, step=2.0,
-                           sigma_floor=0.0)
-    mav = _mav(1)
-    seq = 0
-    with Journal(config.journal) as journal:
-        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
-        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
-        for k in range(17):
-            t = 1.0 + 0.25 * k
-            _position(core, mav, t)
-            for bt in (round(t - 0.2, 3), t):
-                if bt > 1.0:
-                    seq += 1
-                    _bearing(core, bt, seq)
-            core.flush(10.0)
+    def live_end(core, _journal):
         assert float(core.vehicles[1].pose_times[-1]) == 5.0 and core.vehicles[1].belief == (4.0, 0.0)
-        with sqlite3.connect(f"file:{journal.path}?mode=ro", uri=True) as a, \
-                sqlite3.connect(tmp_path / "killed.db") as b:
-            a.backup(b)   # what is durable now: what a kill leaves
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "killed.db"), autostart=False, step=2.0,
-                           sigma_floor=0.0)
+
+    config, mav, seq = _live(tmp_path, 17, lambda t: [bt for bt in (round(t - 0.2, 3), t) if bt > 1.0], live_end)
     with Journal(config.journal) as journal:
         core = ServiceCore(config, journal, Outputs(), clock=lambda: 20.0)
         vs = core.vehicles[1]
@@ -118,28 +129,12 @@ def test_a_bearing_between_the_newest_pose_and_the_newer_planning_sample_is_plac
     after the restart, then the first live sample, at 8.0 s (7 m). It is placed between the
     pose and the planning sample (4.1 m), not onto the first live sample (7 m: no known
     position at or before it was taken for none)."""
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "live.db"), autostart=False, step=2.0,
-                           sigma_floor=0.0)
-    mav = _mav(1)
-    seq = 0
-    with Journal(config.journal) as journal:
-        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
-        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
-        for k in range(18):
-            t = 1.0 + 0.25 * k
-            _position(core, mav, t)
-            if 1.0 < t <= 5.0:
-                seq += 1
-                _bearing(core, t, seq)
-            core.flush(10.0)
-        assert float(core.vehicles[1].pose_times[-1]) == 5.0 and core.vehicles[1].telemetry[-1] == (5.25, 4.25, 0.0)
-        sample = list(core.vehicles[1].telemetry[-1])
-        journal.append_many([("update", None, {"bearings": 0, "plan_from": {"1": sample}})])
-        with sqlite3.connect(f"file:{journal.path}?mode=ro", uri=True) as a, \
-                sqlite3.connect(tmp_path / "killed.db") as b:
-            a.backup(b)
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "killed.db"), autostart=False, step=2.0,
-                           sigma_floor=0.0)
+    def planned_from_a_newer_sample(core, journal):
+        vs = core.vehicles[1]
+        assert float(vs.pose_times[-1]) == 5.0 and vs.telemetry[-1] == (5.25, 4.25, 0.0)
+        journal.append_many([("update", None, {"bearings": 0, "plan_from": {"1": list(vs.telemetry[-1])}})])
+
+    config, mav, seq = _live(tmp_path, 18, lambda t: [t] if 1.0 < t <= 5.0 else [], planned_from_a_newer_sample)
     with Journal(config.journal) as journal:
         core = ServiceCore(config, journal, Outputs(), clock=lambda: 20.0)
         before = len(list(journal.events(("bearing",))))
