@@ -34,6 +34,7 @@ from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
 BURST = 12_000   # bearings: three batches' worth (DRAIN_BATCH), or six queues' of SHALLOW
 SHALLOW = 2048   # inputs: a queue the burst overfills, so that it pushes back
+REORDER_WINDOW = 10.0   # s of the vehicle's clock (see the burst test's config)
 
 
 def open_pair() -> ZenohPair:
@@ -48,6 +49,14 @@ def open_pair() -> ZenohPair:
         a.close()
         raise AssertionError(f"the sessions did not connect on {endpoint}")
     return ZenohPair(a, b, endpoint)
+
+
+def refusals(svc: Service) -> dict:
+    """The service's refusal counts and its last distinct reasons: why bearings that arrived
+    were not accepted (a count that stops is not always a loss in transit)."""
+    c = svc.core.counters
+    return {"counters": {k: v for k, v in c.items() if k.startswith("rejected.")},
+            "reasons": sorted({r.reason for r in svc.core.rejections})[:5]}
 
 
 def burst_bearings(svc: Service, n: int, sensor: str = "burst") -> list[bytes]:
@@ -76,9 +85,14 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
         monkeypatch.setattr(daemon, "MAX_QUEUE", SHALLOW)
     pair = open_pair()
     # the default heartbeat_timeout (3 s): the SITL beats at 1 Hz, and on a loaded machine two
-    # of its heartbeats may arrive up to 3 s apart (asserted below) with nothing holding them
+    # of its heartbeats may arrive up to 3 s apart (asserted below) with nothing holding them.
+    # The burst is stamped at one instant of the vehicle's clock while its own goniometer goes
+    # on: a live bearing put amid the burst and newer than the stamp by more than
+    # reorder_window makes the service refuse the rest of the burst as out of order (by
+    # design, counted). On a loaded machine building and putting the burst takes longer than
+    # the default 1 s, so the window is REORDER_WINDOW: this test is about the link, not the window
     config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
-                           heartbeat_timeout=3.0)
+                           heartbeat_timeout=3.0, reorder_window=REORDER_WINDOW)
     sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=False), session=pair.b)
     behind_targets: list[bool] = []
     try:
@@ -120,9 +134,9 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
             watcher.start()
             for p in payloads:
                 pub.put(p)
-            # as long as it drains (a loaded machine slows it); a count that stops is bearings lost
+            # as long as it drains (a loaded machine slows it); a count that stops names the refusals, if any
             assert wait_progressing(lambda: c["bearing.accepted"] - accepted, BURST, stall=60), \
-                c["bearing.accepted"] - accepted
+                (c["bearing.accepted"] - accepted, refusals(svc))
             watching.set()
             watcher.join(5)
             assert saw_behind.is_set(), "the service was never behind: nothing tested"
@@ -131,7 +145,7 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
                 assert max(heard_gaps) < 3.0, heard_gaps
             assert c["vehicle.heartbeat_lost"] == 0
             assert svc.dropped == 0
-            assert not any(k.startswith("rejected.") for k in c), {k: v for k, v in c.items() if k.startswith("rejected.")}
+            assert not any(k.startswith("rejected.") for k in c), refusals(svc)
             # the mission goes on once caught up: health ok, new steps and targets
             assert wait_until(lambda: svc.health()["status"] == "ok", 20), svc.health()
             assert wait_until(lambda: svc.core.vehicles[1].steps >= steps + 2, 60)
