@@ -20,12 +20,13 @@ Per run: bearings drained per second
 heartbeats as they reached the service, whether the vehicle was declared lost (the
 liveness rule of the service: silence not counted while it is behind, at most
 ``backlog_grace``) and whether it would have been with ``backlog_grace`` 0 (silence from
-the last heartbeat heard: the rule before), samples the service dropped, bearings lost in
-transit (published − journaled: Zenoh closes a link whose BLOCK put waited 5 s), samples
+the last heartbeat heard: the rule before), samples the service dropped, bearings it refused
+(its bearing refusals during the burst, each with a counted reason: not a loss), bearings lost
+in transit (published − journaled − refused: Zenoh closes a link whose BLOCK put waited 5 s), samples
 that waited for room (``pushed_back``), estimator updates and the longest. Last, one JSON
 line: ``{"shallow_drain_median", "deep_drain_median", "drain_ratio", "shallow_...",
 "deep_...": heartbeat_gap_max_s, heartbeat_lost, lost_without_grace, dropped,
-lost_in_transit, pushed_back, updates, update_ms_max}`` of each mode's run with the
+refused, lost_in_transit, pushed_back, updates, update_ms_max}`` of each mode's run with the
 (lower) median drain rate, and the medians.
 """
 
@@ -115,7 +116,7 @@ def run_once(n: int, steps: int, queue_items: int, seed: int) -> dict:
                 pass
             c = core.counters
             vs = core.vehicles[1]
-            accepted0, updates0 = c["bearing.accepted"], c["updates"]
+            accepted0, updates0, refused0 = c["bearing.accepted"], c["updates"], c["rejected.bearing"]
             src = PRESETS["paper-2016"].source
             az = math.atan2(src[1] - vs.belief[1], src[0] - vs.belief[0])
             update_ms: list[float] = []
@@ -165,7 +166,8 @@ def run_once(n: int, steps: int, queue_items: int, seed: int) -> dict:
                    "heartbeat_gap_max_s": round(max(gaps), 2),
                    "heartbeat_lost": c["vehicle.heartbeat_lost"] - lost0,
                    "lost_without_grace": max(gaps) > HEARTBEAT_TIMEOUT,
-                   "dropped": svc.dropped, "pushed_back": svc.pushed_back, "updates": c["updates"] - updates0,
+                   "dropped": svc.dropped, "refused": c["rejected.bearing"] - refused0,
+                   "pushed_back": svc.pushed_back, "updates": c["updates"] - updates0,
                    "update_ms_max": round(max(update_ms or [0.0]))}
     finally:
         rover.stdin.close()
@@ -173,7 +175,7 @@ def run_once(n: int, steps: int, queue_items: int, seed: int) -> dict:
         a.close()
     with Journal(tmp / "j.db") as j:
         journaled = sum(1 for ev in j.events() if ev.kind == "bearing" and ev.payload.get("sensor") == "burst")
-    out["lost_in_transit"] = n - journaled
+    out["lost_in_transit"] = n - journaled - out["refused"]
     return out
 
 
@@ -198,7 +200,7 @@ def main() -> None:
         for r in rs:
             print(f"  {mode:8s} {r['drain_per_s']:6d} bearings/s; heartbeat held {r['heartbeat_gap_max_s']} s, "
                   f"lost {r['heartbeat_lost']} (without the grace: {r['lost_without_grace']}); dropped {r['dropped']}, "
-                  f"lost in transit {r['lost_in_transit']}; pushed back {r['pushed_back']}; {r['updates']} updates, "
+                  f"refused {r['refused']}, lost in transit {r['lost_in_transit']}; pushed back {r['pushed_back']}; {r['updates']} updates, "
                   f"longest {r['update_ms_max']} ms")
     med = {m: sorted(rs, key=lambda r: r["drain_per_s"])[(len(rs) - 1) // 2] for m, rs in runs.items()}
     line = {"bearings": args.bearings, "steps": args.steps, "rounds": args.rounds,
