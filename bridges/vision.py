@@ -26,6 +26,7 @@ from robustloc.bridges.detector import BLOB_TOO_LARGE, MAX_AREA_FRACTION, NO_BLO
 from robustloc.bridges.frames import FrameError, decode_frame
 from robustloc.bridges.messages import Bearing, Diagnostics, Rejection
 from robustloc.bridges.signing import PayloadKeys
+from robustloc.bridges.zenoh_session import declare_bearing_publisher
 from robustloc.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -97,7 +98,8 @@ class VisionBridge:
         self._callbacks: list[Callable[[Bearing], None]] = []
         self._inbox: queue.Queue[bytes | None] = queue.Queue(maxsize=self.settings.queue_size)
         self._closed = threading.Event()
-        self._bearing_pub = session.declare_publisher(self.bearing_key, encoding=zenoh.Encoding.APPLICATION_JSON)
+        # numbered and cached: a service that was down or cut off gets them back
+        self._bearing_pub = declare_bearing_publisher(session, self.bearing_key, encoding=zenoh.Encoding.APPLICATION_JSON)
         self._diag_pub = session.declare_publisher(self.diagnostics_key, encoding=zenoh.Encoding.APPLICATION_JSON)
         self._subscriber = session.declare_subscriber(self.camera_key, self._on_sample)
         self._worker = threading.Thread(target=self._run, name=f"vision-bridge-{vehicle}", daemon=True)

@@ -22,6 +22,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import zenoh
+import zenoh.ext
 
 from robustloc.errors import ConfigError, TransportError
 
@@ -29,6 +30,10 @@ logger = logging.getLogger(__name__)
 
 ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
 MODES = ("peer", "client", "router")
+#: bearings a sensor's publisher keeps for a late or recovering subscriber (see declare_bearing_publisher)
+BEARING_CACHE = 1024
+#: s between a bearing publisher's heartbeats, by which a subscriber learns what it missed
+BEARING_MISS_HEARTBEAT = 0.5
 
 
 _RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+")
@@ -137,6 +142,19 @@ def open_session(settings: ZenohSettings | None = None) -> zenoh.Session:
     logger.info("zenoh session %s open (mode=%s listen=%s connect=%s config=%s)",
                 session.zid(), settings.mode, list(settings.listen), list(settings.connect), settings.config_file)
     return session
+
+
+def declare_bearing_publisher(session: zenoh.Session, key: str, **options: object) -> object:
+    """The publisher every sensor of the project puts its bearings on ``key`` with: an
+    advanced publisher that numbers them and keeps the last BEARING_CACHE, so the service's
+    advanced subscriber (history and recovery) gets back those published while it was down
+    or cut off (a link Zenoh closed drops what it had queued), and counts those the cache no
+    longer held (``bearing.missed``); a plain publisher's would be neither recovered nor
+    counted. ``options``: zenoh's publisher options (``encoding``, ``congestion_control``)."""
+    return zenoh.ext.declare_advanced_publisher(
+        session, key, cache=zenoh.ext.CacheConfig(BEARING_CACHE),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=BEARING_MISS_HEARTBEAT),
+        publisher_detection=True, **options)
 
 
 def describe(settings: ZenohSettings) -> str:

@@ -25,10 +25,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
-import zenoh.ext
 
 from robustloc.bridges import keys
 from robustloc.bridges.signing import PayloadKeys
+from robustloc.bridges.zenoh_session import declare_bearing_publisher
 from robustloc.errors import ConfigError, InputError, TransportError
 from robustloc.sim.protocol import Rover, RoverState
 from robustloc.sim.scenarios import Scenario
@@ -38,7 +38,6 @@ from robustloc.sim.transports import MavutilTransport, Transport, ZenohTransport
 logger = logging.getLogger(__name__)
 
 LOCKSTEP_TICK_US = 20_000  # 50 Hz physics, like a Rover main loop tick
-BEARING_CACHE = 1024       # bearings kept for late or recovering subscribers (Zenoh advanced pub)
 
 
 @dataclass(frozen=True)
@@ -148,9 +147,7 @@ class SitlVehicle:
             rover.transports.append(z)
             # cached, so a service that was down (or cut off) when a bearing was taken gets it
             # back from history on (re)connection: no measurement is lost to a restart
-            bearing_pub = zenoh.ext.declare_advanced_publisher(
-                self.session, keys.bearing(cfg.prefix, cfg.vehicle), cache=zenoh.ext.CacheConfig(BEARING_CACHE),
-                sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=0.5), publisher_detection=True)
+            bearing_pub = declare_bearing_publisher(self.session, keys.bearing(cfg.prefix, cfg.vehicle))
             # truth is for evaluation: never dropped behind a large camera frame (BLOCK)
             truth_pub = self.session.declare_publisher(keys.sim_truth(cfg.prefix),
                                                        congestion_control=zenoh.CongestionControl.BLOCK)

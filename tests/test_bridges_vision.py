@@ -8,6 +8,7 @@ import threading
 import numpy as np
 import pytest
 import zenoh
+import zenoh.ext
 from conftest import wait_until
 
 from robustloc.bridges import keys
@@ -174,3 +175,30 @@ def test_vision_bridge_over_zenoh(zenoh_pair):
     assert diags[-1].component == "vision-bridge/1"
     sub.undeclare()
     dsub.undeclare()
+
+
+def test_a_subscriber_that_was_not_there_gets_the_bridges_bearings_from_its_cache(zenoh_pair):
+    """The bridge's bearings are numbered and cached, as the SITL's goniometer's: a service
+    that was down when they were published (or whose link Zenoh closed) declares its
+    advanced subscriber with history and recovery and gets them back, in order."""
+    rng = np.random.default_rng(5)
+    settings = VisionSettings(diagnostics_interval=0.0, to_world=True, queue_size=8)
+    with VisionBridge(zenoh_pair.a, 1, settings=settings) as bridge:
+        pub = zenoh_pair.b.declare_publisher(keys.camera("robustloc", 1),
+                                             congestion_control=zenoh.CongestionControl.BLOCK)
+        assert wait_until(lambda: pub.matching_status.matching, 5.0)
+        for i in range(3):   # published while nobody subscribes to the bearings
+            pub.put(encode_frame(render_frame(0.1 * i, EQUI, rng),
+                                 FrameMeta(time=1.0 + i, vehicle=1, camera=EQUI, frame="world", seq=i)))
+        assert wait_until(lambda: bridge.counters["bearings"] == 3, 10.0), bridge.counters
+        got: list[Bearing] = []
+        sub = zenoh.ext.declare_advanced_subscriber(   # as the service declares it (service/daemon.py)
+            zenoh_pair.b, keys.bearing("robustloc", 1), lambda s: got.append(Bearing.from_bytes(s.payload.to_bytes())),
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+            recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+        try:
+            assert wait_until(lambda: len(got) == 3, 10.0), got
+            assert [b.seq for b in got] == [0, 1, 2] and [b.time for b in got] == [1.0, 2.0, 3.0]
+        finally:
+            sub.undeclare()
+            pub.undeclare()
