@@ -49,7 +49,7 @@ from robustloc.service.daemon import Service
 from robustloc.service.foxglove import FAN_CANDIDATES, FoxgloveView, add_foxglove_arguments, covariance_ellipse, view_from_args
 from robustloc.service.foxglove import subscribe as subscribe_view
 from robustloc.service.journal import check_creatable_dir, make_dir
-from robustloc.sim.plots import map_axes
+from robustloc.sim.plots import map_axes, save_figure
 from robustloc.sim.report import metre_decimals
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
@@ -277,8 +277,7 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def register(sub: Any) -> None:

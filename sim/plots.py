@@ -132,6 +132,7 @@ def trajectories_figure(config, data, summary, command=None):
     """Paper Fig. 1a: each strategy's paths in a map view (every vehicle's, for a fleet); the
     source and the starts in every panel."""
     plt = _pyplot()
+    from matplotlib.collections import LineCollection
     scn = config.scenario
     src_e, src_n = map_xy(scn.source_array)
     st_e, st_n = map_xy(scn.starts)            # (vehicles,) each
@@ -146,6 +147,7 @@ def trajectories_figure(config, data, summary, command=None):
     xlim, ylim = map_limits(east, north, [(src_e, src_n)] + list(zip(st_e, st_n)))
     col = colours(strategies)
     alpha = max(0.03, min(0.3, 6.0 / config.runs))
+    legend_ax = axes.flat[0]
     for ax, s in zip(axes.flat, strategies):
         d = data[s]
         c, _ls = col[s]
@@ -154,8 +156,13 @@ def trajectories_figure(config, data, summary, command=None):
         for v in range(scn.n_vehicles):
             pe = np.column_stack([np.full(config.runs, st_e[v]), d["robot_y"][:, :, v]])
             pn = np.column_stack([np.full(config.runs, st_n[v]), d["robot_x"][:, :, v]])
-            for i in range(config.runs):
-                ax.plot(pe[i], pn[i], color=c, lw=0.6, alpha=alpha)
+            if ax is legend_ax:     # loc="best" keeps the legend off Line2D data, not off a collection
+                for i in range(config.runs):
+                    ax.plot(pe[i], pn[i], color=c, lw=0.6, alpha=alpha)
+            else:                   # one collection a panel, drawn as the lines would be
+                ax.add_collection(LineCollection(np.stack([pe, pn], axis=-1), colors=[c], linewidths=0.6,
+                                                 alpha=alpha, capstyle="projecting", joinstyle="round"),
+                                  autolim=False)
             ax.plot(pe[rep], pn[rep], color="black", lw=1.6, label="median-error run" if v == 0 else None)
         ax.plot(src_e, src_n, marker="*", ms=13, color="crimson", ls="none", label="source x*", zorder=5)
         ax.plot(st_e, st_n, marker="o", ms=6, color="black", mfc="white", ls="none",
@@ -174,7 +181,7 @@ def trajectories_figure(config, data, summary, command=None):
         map_axes(ax, ylabel=False)
     for ax in axes[:, 0]:
         map_axes(ax, xlabel=False)
-    axes.flat[0].legend(fontsize=7, loc="best")
+    legend_ax.legend(fontsize=7, loc="best")
     fig.suptitle(f"Robot paths, map view (paper Fig. 1a) — {_title(config)}", fontsize=11)
     fig.tight_layout(rect=(0, 0.035, 1, 0.975))
     stamp(fig, command)
@@ -418,7 +425,13 @@ def grid_figure(result: dict, command: str | None = None):
 
 def save_figure(fig, path: Path) -> Path:
     """Save ``fig`` as a PNG at ``path`` and close it."""
+    from matplotlib.layout_engine import PlaceHolderLayoutEngine
+
     plt = _pyplot()
+    # the layout is done (tight_layout); the placeholder engine it leaves would make
+    # savefig draw the whole figure once more, for nothing, before drawing it
+    if isinstance(fig.get_layout_engine(), PlaceHolderLayoutEngine):
+        fig.set_layout_engine(None)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)

@@ -305,6 +305,67 @@ def test_every_map_panel_shows_the_source_and_the_start_east_right_north_up():
         plt.close(fig)
 
 
+def test_every_run_is_drawn_in_every_panel_and_a_collection_renders_as_its_lines(tmp_path):
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    from robustloc.sim.compare import CompareConfig, run_all
+    from robustloc.sim.plots import save_figure, trajectories_figure
+    from robustloc.sim.report import arrays, summarise
+
+    scn = load_scenario("paper-2016")
+    config = CompareConfig(scenario=scn, strategies=("identification-d", "straight", "random"), runs=3, steps=6)
+    results = run_all(config)
+    data = arrays(results, config.strategies, 3, 6)
+    fig = trajectories_figure(config, data, summarise(config, results, 0.0))
+    panels = [ax for ax in fig.axes if ax.get_visible()]
+    try:
+        # the legend's panel: one line a run (loc="best" keeps the legend off them), and the median run
+        assert len([ln for ln in panels[0].get_lines() if ln.get_linewidth() == 0.6]) == 3
+        for ax, s in zip(panels[1:], config.strategies[1:]):
+            (runs,) = [c for c in ax.collections if isinstance(c, LineCollection)]
+            drawn = runs.get_segments()
+            assert len(drawn) == 3
+            for i, path in enumerate(drawn):
+                assert np.allclose(path[1:, 0], data[s]["robot_y"][i, :, 0])       # east right
+                assert np.allclose(path[1:, 1], data[s]["robot_x"][i, :, 0])       # north up
+                assert tuple(path[0]) == (scn.start[1], scn.start[0])
+    finally:
+        plt.close(fig)
+    # the same paths as Line2D and as one collection: the same pixels
+    pngs = []
+    for as_lines in (True, False):
+        fig, ax = plt.subplots(figsize=(3, 3))
+        paths = np.stack([data["random"]["robot_y"][:, :, 0], data["random"]["robot_x"][:, :, 0]], axis=-1)
+        paths[1, 2:4] = np.nan                                                      # a gap, as a run without a pose
+        if as_lines:
+            for p in paths:
+                ax.plot(p[:, 0], p[:, 1], color="C1", lw=0.6, alpha=0.3)
+        else:
+            ax.add_collection(LineCollection(paths, colors=["C1"], linewidths=0.6, alpha=0.3, capstyle="projecting",
+                                             joinstyle="round"), autolim=False)
+        ax.set_xlim(np.nanmin(paths[..., 0]) - 1e-3, np.nanmax(paths[..., 0]) + 1e-3)
+        ax.set_ylim(np.nanmin(paths[..., 1]) - 1e-3, np.nanmax(paths[..., 1]) + 1e-3)
+        pngs.append(save_figure(fig, tmp_path / f"{as_lines}.png").read_bytes())
+    assert pngs[0] == pngs[1]
+
+
+def test_a_saved_figure_is_drawn_once_after_its_layout(tmp_path, monkeypatch):
+    import matplotlib.figure
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.plots import save_figure
+
+    draws = []
+    draw = matplotlib.figure.Figure.draw
+    monkeypatch.setattr(matplotlib.figure.Figure, "draw", lambda self, r: (draws.append(1), draw(self, r))[1])
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    save_figure(fig, tmp_path / "f.png")
+    assert len(draws) == 1 and (tmp_path / "f.png").stat().st_size > 0
+
+
 def test_map_limits_keep_the_points_outside_the_paths():
     from robustloc.sim.plots import map_limits
 
