@@ -356,23 +356,30 @@ CLAIM_TESTS = {
 THIRTY_PERCENT = 0.70
 
 
-def _thirty_percent_rule(p: dict, divergent: int, alpha: float, testable: bool = True) -> dict:
+def _thirty_percent_rule(p: dict, divergent: int, alpha: float, runs: int, can_pass: bool = True) -> dict:
     """One uncertainty-aware rule's part of the "30 % lower" claim, from its paired statistics
     against identification-d at the last checkpoint (``p``) and its divergent runs: ``result``
     "passes" (verdict lower, i.e. Holm-adjusted Wilcoxon p < ``alpha`` with the CI below 1,
     the CI's upper end at or below 0.70 and no divergent run), "refuted" (a divergent run, or
-    the CI wholly above 0.70) or "undecided", with ``why`` unless it passes; "not testable"
-    (its numbers only, no part) when the claim is not (``testable`` False: too few runs)."""
+    the CI wholly above 0.70) or "undecided", with ``why`` unless it passes.
+
+    What ``runs`` runs can conclude: a divergent run is observed, so it refutes the rule
+    whatever the number of runs; the CI wholly above 0.70 refutes it from
+    :func:`~robustloc.sim.stats.min_runs_for_significance` (``alpha``) runs (6 at 5 %: with
+    fewer no interval of a median has 95 % coverage, the range of n runs covering it with
+    probability 1 - 2^(1-n)); passing needs the Holm-adjusted test (``can_pass`` False: too
+    few runs for it), and a rule that cannot pass and is not refuted is "not testable" (its
+    numbers only)."""
     lo, hi = p["median_ratio_ci"]
     known = lo is not None and hi is not None
     x = {"median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
          "wilcoxon_p_holm": p["wilcoxon_p_holm"], "divergent_runs": divergent}
-    if not testable:
-        return x | {"result": "not testable"}
     if divergent:
         return x | {"result": "refuted", "why": f"{divergent} divergent run(s)"}
-    if known and lo > THIRTY_PERCENT:
+    if known and lo > THIRTY_PERCENT and runs >= min_runs_for_significance(alpha):
         return x | {"result": "refuted", "why": f"the CI [{_f(lo, 3)}, {_f(hi, 3)}] is wholly above 0.70"}
+    if not can_pass:
+        return x | {"result": "not testable"}
     if p["verdict"] == "lower" and known and hi <= THIRTY_PERCENT:
         return x | {"result": "passes"}
     if not known or hi > THIRTY_PERCENT:
@@ -405,15 +412,18 @@ def claims(summary: dict) -> dict:
       Holm-adjusted Wilcoxon p < ALPHA) holds, "higher" does not hold;
     - 30 % lower: every uncertainty-aware rule is judged (:func:`_thirty_percent_rule`): it
       passes with a "lower" verdict, the upper end of its ratio CI at or below 0.70 and no
-      divergent run, and is refuted by a divergent run (observed) or a CI whose lower end is
-      above 0.70 (the CI excludes the claimed region). The claim holds when any rule passes
-      (``passing`` names them; the p-values are Holm-adjusted over every strategy, the 0.70
-      end of each CI is not: docs/science.md), does not hold when every rule is refuted, else
-      is not significant (``why``: each undecided rule's reason); ``rules`` has each rule's
-      verdict and ``best`` the rule the line shows (the passing one with the smallest ratio,
-      else the undecided one with the fewest divergent runs, then the smallest ratio). Both
-      need the runs at which the Holm-adjusted exact signed-rank test over those strategies
-      can reach p < ALPHA, and identification-d run.
+      divergent run, and is refuted by a divergent run (observed, so at any number of runs)
+      or a CI whose lower end is above 0.70 (the CI excludes the claimed region; from 6 runs
+      at 5 %). The claim holds when any rule passes (``passing`` names them; the p-values are
+      Holm-adjusted over every strategy, the 0.70 end of each CI is not: docs/science.md),
+      does not hold when every rule is refuted, else is not significant (``why``: each
+      undecided rule's reason); ``rules`` has each rule's verdict and ``best`` the rule the
+      line shows (the passing one with the smallest ratio, else the undecided one with the
+      fewest divergent runs, then the smallest ratio). Both need identification-d run; the
+      error claims, and the 30 % claim's "holds", need the runs at which the Holm-adjusted
+      exact signed-rank test over those strategies can reach p < ALPHA. With fewer the 30 %
+      claim still does not hold when every rule is refuted, and is otherwise not testable
+      (``why`` names the rules already refuted).
     """
     per = summary["strategies"]
     initial = summary["initial_range"]
@@ -466,10 +476,11 @@ def claims(summary: dict) -> dict:
         out["best_30_percent_lower"] = _untestable(error_why, best=None, test=CLAIM_TESTS["30"])
     aware = [(s, p) for s, p in aware if p is not None and p["median_ratio"] is not None]
     if aware:
-        rules = {s: _thirty_percent_rule(p, per[s]["divergent_runs"], summary["alpha"], error_why is None)
+        rules = {s: _thirty_percent_rule(p, per[s]["divergent_runs"], summary["alpha"], summary["runs"],
+                                         error_why is None)
                  for s, p in aware}
         passing = sorted((s for s in rules if rules[s]["result"] == "passes"), key=lambda s: rules[s]["median_ratio"])
-        open_ = [s for s in rules if rules[s]["result"] == "undecided"]
+        open_ = [s for s in rules if rules[s]["result"] in ("undecided", "not testable")]
         # the rule whose numbers the claim's line shows: the passing one with the smallest ratio, else
         # the undecided (else refuted, or not testable) one with the fewest divergent runs, then the
         # smallest ratio
@@ -479,13 +490,17 @@ def claims(summary: dict) -> dict:
         numbers = {"best": best, "median_ratio": x["median_ratio"], "median_ratio_ci": x["median_ratio_ci"],
                    "wilcoxon_p_holm": x["wilcoxon_p_holm"], "divergent_runs": x["divergent_runs"],
                    "passing": passing, "rules": rules, "test": CLAIM_TESTS["30"]}
-        if error_why is not None:
-            out["best_30_percent_lower"] = _untestable(error_why, **numbers)
+        def reasons(names):
+            return "; ".join(f"{s}: {rules[s]['why']}" for s in names)
+        refuted = [s for s in rules if rules[s]["result"] == "refuted"]
+        refuted_by = None if open_ or passing else f"every uncertainty-aware rule is refuted: {reasons(rules)}"
+        if error_why is not None and refuted_by is None:
+            # no rule can pass with these runs, and not every rule is refuted (which needs no test)
+            out["best_30_percent_lower"] = _untestable(
+                error_why + (f"; refuted whatever the runs: {reasons(refuted)}; not refuted: {', '.join(open_)}"
+                             if refuted else ""), **numbers)
         else:
-            def reasons(names):
-                return "; ".join(f"{s}: {rules[s]['why']}" for s in names)
             why = f"no uncertainty-aware rule passes, and {reasons(open_)}" if open_ else ""
-            refuted_by = None if open_ or passing else f"every uncertainty-aware rule is refuted: {reasons(rules)}"
             out["best_30_percent_lower"] = numbers | _judged(bool(passing), refuted_by is not None, why, refuted_by)
     return out
 
@@ -678,7 +693,9 @@ def markdown(summary: dict, command: str) -> str:
                "it does not hold only when the data refute it (significant the other way, or the CI wholly "
                "outside the claimed region); otherwise it is not significant, with what the interval still allows. "
                f"A claim is judged only where this run can refute it: the paired claims need the runs at which "
-               f"the Holm-adjusted exact signed-rank test can reach p < {summary['alpha']:g}, the shape claims at "
+               f"the Holm-adjusted exact signed-rank test can reach p < {summary['alpha']:g} (the 30 % claim only "
+               f"to hold: a divergent run refutes a rule whatever the runs, a CI wholly above 0.70 from "
+               f"{min_runs_for_significance(summary['alpha'])} runs), the shape claims at "
                f"least {min_runs_for_significance(summary['alpha'])} runs and a path of "
                f"{MIN_SHAPE_PATH:.2f} x the initial range; otherwise **not testable**, with the reason."), ""]
     c = summary["claims"]

@@ -392,11 +392,12 @@ def test_compare_console_line_names_the_claim_it_judges(tmp_path, capsys):
     line = capsys.readouterr().out.splitlines()[-1]
     claim = json.loads((out / "summary.json").read_text())["claims"]["best_30_percent_lower"]
     assert line.startswith("best uncertainty-aware rule: posterior-d")
-    # two runs cannot refute it: the line says so, with the reason
-    assert claim["result"] == "not testable" and claim["holds"] is None
+    # eight steps of 1 cm from 1 m: posterior-d diverges in both runs, which refutes it even on two
+    # runs; the line gives the verdict with its reason
+    assert claim["result"] == "does not hold" and claim["holds"] is False
+    assert claim["why"] == "every uncertainty-aware rule is refuted: posterior-d: 2 divergent run(s)"
     assert line.endswith(f"; any rule at least 30 % lower (CI upper end <= 0.70, p (Holm) < 0.05, no divergent run): "
-                         f"not testable "
-                         f"({claim['why']})")
+                         f"does not hold ({claim['why']})")
 
 
 def test_seeds_side_by_side(tmp_path, capsys):

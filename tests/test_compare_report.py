@@ -207,35 +207,44 @@ def test_a_three_step_run_judges_no_claim(tmp_path):
     assert c["result"] == "not testable" and c["holds"] is None
 
 
-def test_thirty_percent_claim_with_too_few_runs_names_no_rules_part_only_why_it_is_not_testable(tmp_path):
-    """Five runs, two rules (7 needed for Holm over 2): a divergent run and a CI wholly above 0.70 would
-    each refute a rule, but no verdict of any kind is given, the claim's nor a rule's; the
-    rules' numbers stay. The same on a real three-run comparison."""
+def test_thirty_percent_claim_with_too_few_runs_to_pass_still_refutes_what_the_runs_refute(tmp_path):
+    """Two rules (7 runs needed for a Holm-adjusted p < 0.05 over 2): with fewer no rule can
+    pass, but a divergent run refutes its rule at any number of runs, and a CI wholly above
+    0.70 from 6 runs (with 5 the range of the runs covers their median only with probability
+    1 - 2^-4 < 95 %). The claim does not hold when every rule is refuted, else is not
+    testable, naming what is refuted; an open rule gets its numbers, no part."""
     rules = {"uncertainty-d": _lognormal(0.9, 0.02), "posterior-d": _lognormal(0.5, 0.1)}
     x = _thirty_percent_of(rules, runs=5, divergent={"posterior-d": 1})["best_30_percent_lower"]
     assert x["result"] == "not testable" and x["holds"] is None and x["passing"] == []
-    assert "5 runs, fewer than 7" in x["why"]
-    assert {r["result"] for r in x["rules"].values()} == {"not testable"} and "why" not in x["rules"]["posterior-d"]
-    assert x["rules"]["uncertainty-d"]["median_ratio_ci"][0] > 0.70 and x["rules"]["posterior-d"]["divergent_runs"] == 1
+    assert x["why"].startswith("5 runs, fewer than 7")
+    assert "refuted whatever the runs: posterior-d: 1 divergent run(s); not refuted: uncertainty-d" in x["why"]
+    r = x["rules"]
+    assert r["posterior-d"]["result"] == "refuted" and r["uncertainty-d"]["result"] == "not testable"
+    assert r["uncertainty-d"]["median_ratio_ci"][0] > 0.70 and "why" not in r["uncertainty-d"]
     assert x["best"] == "uncertainty-d"   # the fewest divergent runs
-    line = thirty_percent_line(x, "1")
-    claim = line.partition(" Test: ")[0]
-    rules_part = claim.partition("[CI]: ")[2]   # after the claim's own wording
-    for name, r in x["rules"].items():
-        assert f"{name} {r['median_ratio']:.3f} [{r['median_ratio_ci'][0]:.3f}," in claim, claim
-    assert "1 divergent" in claim
-    for word in ("refuted", "passes", "undecided", "holds", "not significant"):
-        assert word not in rules_part, (word, claim)
+    claim = thirty_percent_line(x, "1").partition(" Test: ")[0]
+    assert "posterior-d 0." in claim and "1 divergent: refuted (1 divergent run(s))" in claim
+    assert claim.count("refuted (") == 1 and "passes" not in claim.partition("[CI]: ")[2]
     assert claim.endswith(f"**not testable** ({x['why']}).")
-    compare("paper-2016", runs=3, steps=4, strategies="identification-d,uncertainty-d,posterior-d", out=tmp_path,
+    # six runs: the CI refutes uncertainty-d too, and with every rule refuted the claim does not hold
+    x = _thirty_percent_of(rules, runs=6, divergent={"posterior-d": 1})["best_30_percent_lower"]
+    assert x["result"] == "does not hold" and x["holds"] is False
+    assert {v["result"] for v in x["rules"].values()} == {"refuted"} and "wholly above 0.70" in x["why"]
+    # every rule divergent in every run of a real three-run comparison: refuted, whatever the runs
+    res = compare("paper-2016", runs=3, steps=3, strategies="identification-d,uncertainty-d,posterior-d", out=tmp_path,
+                  figures=False)
+    x = res.summary["claims"]["best_30_percent_lower"]
+    assert all(v["divergent_runs"] == 3 for v in x["rules"].values())
+    assert x["result"] == "does not hold" and x["holds"] is False and x["why"].startswith("every uncertainty-aware")
+    md = next(ln for ln in (tmp_path / "summary.md").read_text().splitlines() if "at least 30 % better" in ln)
+    assert "**does not hold**" in md and md.count("refuted (3 divergent run(s))") == 2
+    # with rules that do not diverge (40 steps), the same three runs decide nothing
+    compare("paper-2016", runs=3, steps=40, strategies="identification-d,uncertainty-d,posterior-d", out=tmp_path,
             figures=False)
     md = next(ln for ln in (tmp_path / "summary.md").read_text().splitlines() if "at least 30 % better" in ln)
     claim = md.partition(" Test: ")[0]
-    rules_part = claim.partition("[CI]: ")[2]
-    assert claim.endswith("**not testable** (3 runs, fewer than 7: the fewest at which the exact two-sided "
-                          "signed-rank test, Holm-adjusted over 2 strategies can reach p < 0.05, its smallest p "
-                          "being 2 x 2^(1-n)).") and "uncertainty-d " in claim, claim
-    assert rules_part and not any(w in rules_part for w in ("refuted", "passes", "undecided")), claim
+    assert "**not testable** (3 runs, fewer than 7: the fewest at which the exact two-sided signed-rank test, " \
+           "Holm-adjusted over 2 strategies can reach p < 0.05, its smallest p being 2 x 2^(1-n)" in claim, claim
 
 
 def test_oracle_claim_is_not_testable_with_three_runs(tmp_path):
