@@ -51,6 +51,7 @@ from robustloc.sim.oracle import ORACLES
 from robustloc.sim.plots import FIGURE_NAMES, write_figures
 from robustloc.sim.report import REFERENCE, arrays, markdown, seeds_markdown, summarise
 from robustloc.sim.scenarios import PRESETS, RUNNABLE_CASES, Scenario, load_scenario
+from robustloc.sim.stats import MIN_CI_RUNS
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
 log = logging.getLogger(__name__)
@@ -547,11 +548,12 @@ def _run(args) -> int:
         print(f"wrote {result.csv_path.parent} in {result.wall_seconds:.1f} s")
         c = result.summary["claims"].get("best_30_percent_lower")
         if c and c.get("best"):
-            ci = ", ".join("–" if v is None else f"{v:.3f}" for v in c["median_ratio_ci"])
+            ci = (f"no 95 % CI with fewer than {MIN_CI_RUNS} runs" if result.summary["runs"] < MIN_CI_RUNS else
+                  "95 % CI " + ", ".join("–" if v is None else f"{v:.3f}" for v in c["median_ratio_ci"]))
             why = (f" ({', '.join(c['passing'])})" if c.get("passing") and c["result"] == "holds" else
                    f" ({c['why']})" if c.get("why") else "")
             print(f"best uncertainty-aware rule: {c['best']}, paired median error ratio to {REFERENCE} "
-                  f"{c['median_ratio']:.3f} [95 % CI {ci}], {c['divergent_runs']} divergent; "
+                  f"{c['median_ratio']:.3f} [{ci}], {c['divergent_runs']} divergent; "
                   f"any rule at least 30 % lower (CI upper end <= 0.70, p (Holm) < 0.05, no divergent run): "
                   f"{c['result']}{why}")
     return 0

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from robustloc.sim.report import runs_text
-from robustloc.sim.stats import worst_case_percentile
+from robustloc.sim.stats import MIN_CI_RUNS, worst_case_percentile
 from robustloc.sim.strategies import family
 
 _FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens",
@@ -118,6 +118,11 @@ def _title(config) -> str:
     return (f"{config.scenario.name}, {fleet}{config.estimator} estimator, {runs_text(config.runs)} x "
             f"{config.steps} steps, "
             f"seed {config.seed}{'' if config.guard else ', trap guard off'}")
+
+
+def _no_ci(config) -> str:
+    """A paired figure's note when its runs are too few for a CI (stats.bootstrap_ci), else ""."""
+    return f" (none: {runs_text(config.runs)}, fewer than {MIN_CI_RUNS})" if config.runs < MIN_CI_RUNS else ""
 
 
 def _finite_or_nan(a):
@@ -266,7 +271,9 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
     plt, baseline, per, names, cps, fig, ax = _paired_axes(config, summary)
     markers = ("o", "s", "D")
     offsets = np.linspace(-0.25, 0.25, len(cps))
-    ends = [v for s in names for cp in cps for v in per[s]["paired"][cp]["median_ratio_ci"] if v is not None and v > 0]
+    ends = [v for s in names for cp in cps
+            for v in (*per[s]["paired"][cp]["median_ratio_ci"], per[s]["paired"][cp]["median_ratio"])
+            if v is not None and v > 0]
     # the axis spans the intervals, at most 0.2..3 x: a rule far off (random) is drawn at the edge
     lo_lim = max(min(ends + [0.8]) / 1.1, 0.2)
     hi_lim = min(max(ends + [1.25]) * 1.1, 3.0)
@@ -275,12 +282,13 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
             p = per[s]["paired"][cp]
             lo, hi = p["median_ratio_ci"]
             m = p["median_ratio"]
-            if m is None or lo is None or hi is None:
+            if m is None or not m > 0:
                 continue
             sig = p["verdict"] != "not significant"
             c = f"C{j}"
             y = i + offsets[j]
-            ax.plot(np.clip([lo, hi], lo_lim, hi_lim), [y, y], color=c, lw=1.4)
+            if lo is not None and hi is not None:       # none with fewer runs than a 95 % CI needs
+                ax.plot(np.clip([lo, hi], lo_lim, hi_lim), [y, y], color=c, lw=1.4)
             ax.plot(np.clip(m, lo_lim, hi_lim), y, marker=markers[j % 3], color=c, mfc=c if sig else "white", ms=6,
                     ls="none", label=f"step {cp}" if i == 0 else None)
             if not lo_lim <= m <= hi_lim:
@@ -300,7 +308,8 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
     ax.grid(axis="x", which="both", alpha=0.3)
     if names:                   # no paired strategy: no legend (the axes say why)
         ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
-    ax.set_title(f"Per-run error ratio to {baseline}: median and 95 % paired bootstrap CI\nfilled = significant "
+    ax.set_title(f"Per-run error ratio to {baseline}: median and 95 % paired bootstrap CI{_no_ci(config)}\n"
+                 f"filled = significant "
                  f"(CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
@@ -319,11 +328,12 @@ def _difference_figure(config, summary, command=None):
             p = per[s]["paired"][cp]
             lo, hi = p["median_difference_ci"]
             m = p["median_difference"]
-            if m is None or lo is None or hi is None:
+            if m is None:
                 continue
             c = f"C{j}"
             y = i + offsets[j]
-            ax.plot([lo, hi], [y, y], color=c, lw=1.4)
+            if lo is not None and hi is not None:
+                ax.plot([lo, hi], [y, y], color=c, lw=1.4)
             ax.plot(m, y, marker=("o", "s", "D")[j % 3], color=c, mfc=c if p["verdict"] != "not significant" else "white",
                     ms=6, ls="none", label=f"step {cp}" if i == 0 else None)
     ax.axvline(0.0, color="black", lw=0.9)
@@ -335,7 +345,8 @@ def _difference_figure(config, summary, command=None):
     ax.grid(axis="x", which="both", alpha=0.3)
     if names:                   # no paired strategy: no legend (the axes say why)
         ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
-    ax.set_title(f"Per-run error difference to {baseline}, m: median and 95 % paired bootstrap CI\nfilled = significant "
+    ax.set_title(f"Per-run error difference to {baseline}, m: median and 95 % paired bootstrap CI{_no_ci(config)}\n"
+                 f"filled = significant "
                  f"(ratio CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)
     fig.tight_layout(rect=(0, 0.03, 1, 1))

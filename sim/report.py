@@ -44,7 +44,7 @@ import numpy as np
 from robustloc.graphs.planner import kernel_loaded
 from robustloc.graphs.records import model_floors
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
-from robustloc.sim.stats import (bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
+from robustloc.sim.stats import (MIN_CI_RUNS, bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
                                  paired_comparison, steps_to_accuracy, verdict, worst_case_percentile)
 from robustloc.sim.strategies import family
 
@@ -196,7 +196,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
             reach = steps_to_accuracy(err, frac * initial_range)
             entry["steps_to_accuracy"][str(frac)] = {
                 "level": _num(frac * initial_range), "median": _num(np.median(reach)),
-                "ci": [_num(v) for v in bootstrap_ci(reach, np.median, rng)],
+                "ci": _steps_ci(reach, rng),
                 "reached": _num(np.mean(np.isfinite(reach)))}
         per[s] = entry
     baseline = getattr(config, "baseline", REFERENCE)
@@ -542,6 +542,21 @@ def _steps(v, steps):
     return f"> {steps}" if v is None else f"{v:.0f}"
 
 
+def _steps_ci(reach, rng) -> list | None:
+    """summary.json's CI of the median steps to reach a level: null ends where not reached
+    (inf), the whole CI null with too few runs for one (stats.bootstrap_ci)."""
+    ci = bootstrap_ci(reach, np.median, rng)
+    return None if np.size(reach) < MIN_CI_RUNS else [_num(v) for v in ci]
+
+
+def _steps_cell(entry: dict, steps: int) -> str:
+    """summary.md's cell of steps to reach a level: the median [CI] ("> steps": not reached)."""
+    median = _steps(entry["median"], steps)
+    if entry["ci"] is None:
+        return f"{median} [–, –]"
+    return f"{median} [{_steps(entry['ci'][0], steps)}, {_steps(entry['ci'][1], steps)}]"
+
+
 def _fleet_text(vehicles: int) -> str:
     """summary.md's opening words on the fleet."""
     if vehicles == 1:
@@ -615,7 +630,9 @@ def markdown(summary: dict, command: str) -> str:
               f"{summary['machine']} (1-min load average {summary['load_average_1min_at_end']} at the end; "
               f"CPU time of the runs {summary['cpu_seconds']:.1f} s)."), "",
              (f"Errors in m (initial range {summary['initial_range']:.3g} m). Divergent = final error > "
-              f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: bootstrap 95 % CI over runs."), "",
+              f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: bootstrap 95 % CI over runs"
+              + (f" (none, –, with fewer than {MIN_CI_RUNS} runs: the range of n runs covers their median with "
+                 "probability 1 − 2^(1−n), below 95 %)" if summary["runs"] < MIN_CI_RUNS else "") + "."), "",
              "| strategy | " + " | ".join(f"median err @{c}" for c in cps) + f" | mean err @{last} | p95 err @{last} "
              f"| divergent | final dist / initial | RMSE/√trCRLB known positions{bound_tag} "
              f"| RMSE/√trCRLB graph at truth{bound_tag} | NEES (2 ideal) | NEES test | s/run |",
@@ -672,8 +689,7 @@ def markdown(summary: dict, command: str) -> str:
         base_steps = per[baseline]["steps_to_accuracy"] if baseline in per else None
         if base_steps is not None:
             cells = ["1", ] * (len(cps) - 1) + ["1 (baseline)", "0", "–", "–", "–"]
-            cells += [f"{_steps(base_steps[str(a)]['median'], steps)} [{_steps(base_steps[str(a)]['ci'][0], steps)}, "
-                      f"{_steps(base_steps[str(a)]['ci'][1], steps)}]" for a in levels]
+            cells += [_steps_cell(base_steps[str(a)], steps) for a in levels]
             lines.append(f"| {baseline} | " + " | ".join(cells) + " |")
         for s in paired:
             pb = per[s]["paired"]
@@ -684,8 +700,7 @@ def markdown(summary: dict, command: str) -> str:
                       q["median_difference_ci"], nd), _ci(q["win_rate"], q["win_rate_ci"], 2),
                       _p(q["wilcoxon_p_holm"]), f"**{v}**" if v != "not significant" else v]
             st = per[s]["steps_to_accuracy"]
-            cells += [f"{_steps(st[str(a)]['median'], steps)} [{_steps(st[str(a)]['ci'][0], steps)}, "
-                      f"{_steps(st[str(a)]['ci'][1], steps)}]" for a in levels]
+            cells += [_steps_cell(st[str(a)], steps) for a in levels]
             lines.append(f"| {s} | " + " | ".join(cells) + " |")
     lines += oracle_markdown(summary)
     lines += ["", "## The paper's claims, checked", "",

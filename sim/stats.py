@@ -33,17 +33,26 @@ import numpy as np
 BOOTSTRAP = 2000
 #: largest number of non-zero pairs for which the signed-rank null is computed exactly
 EXACT_MAX = 400
+#: the fewest values of which :func:`bootstrap_ci` gives a 95 % interval
+MIN_CI_RUNS = 6
 
 
 def bootstrap_ci(values, stat, rng: np.random.Generator, n: int = BOOTSTRAP) -> tuple[float, float]:
-    """Percentile bootstrap 95 % CI of ``stat(values, axis=1)`` over resampled runs.
+    """Percentile bootstrap 95 % CI of ``stat(values, axis=1)`` over resampled runs; (nan,
+    nan) for fewer than :data:`MIN_CI_RUNS` values.
 
     For paired data pass the per-run paired quantity (ratio, difference, win): resampling
-    its entries resamples the pairs."""
+    its entries resamples the pairs. With fewer than 6 values no interval between them is a
+    95 % interval of their median (the range of n runs covers it with probability
+    1 - 2^(1-n), 94 % for 5; a bootstrap interval lies inside that range, and one run's is
+    a point): nan, though the draws are still taken, so the intervals computed after it from
+    the same ``rng`` do not depend on it."""
     x = np.asarray(values, dtype=float)
     if x.size == 0:
         return (math.nan, math.nan)
     idx = rng.integers(0, x.size, size=(n, x.size))
+    if x.size < MIN_CI_RUNS:
+        return (math.nan, math.nan)
     s = stat(x[idx], axis=1)
     with np.errstate(invalid="ignore"):
         return (float(np.percentile(s, 2.5)), float(np.percentile(s, 97.5)))
@@ -291,7 +300,7 @@ def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
     return out
 
 
-__all__ = ["BOOTSTRAP", "EXACT_MAX", "bootstrap_ci", "chi2_even_quantile", "chi2_even_sf", "holm",
+__all__ = ["BOOTSTRAP", "EXACT_MAX", "MIN_CI_RUNS", "bootstrap_ci", "chi2_even_quantile", "chi2_even_sf", "holm",
            "min_runs_for_significance", "nees_test", "paired_comparison", "paired_ratio", "smallest_signed_rank_p",
            "steps_to_accuracy", "verdict", "wilcoxon_signed_rank",
            "worst_case_percentile"]

@@ -59,8 +59,9 @@ def test_summary_json_has_the_documented_keys(small_run):
             assert key in entry, (name, key)
         assert list(entry["median_error"]) == cps
         assert 0 <= entry["divergent_runs"] <= 3
-        lo, hi = entry["median_error_ci"][cps[-1]]
-        assert lo <= entry["median_error"][cps[-1]] <= hi
+        # three runs: too few for a 95 % interval of anything (stats.bootstrap_ci), so none
+        assert entry["median_error_ci"][cps[-1]] == [None, None] and entry["final_distance_ci"] == [None, None]
+        assert all(v["ci"] is None for v in entry["steps_to_accuracy"].values())
     assert summary["wall_seconds"] > 0
     assert "best_30_percent_lower" in summary["claims"]
     assert summary["plan_kernel"] is True   # installed by pip: the compiled planner ran
@@ -348,6 +349,29 @@ def test_every_run_is_drawn_in_every_panel_and_a_collection_renders_as_its_lines
         ax.set_ylim(np.nanmin(paths[..., 1]) - 1e-3, np.nanmax(paths[..., 1]) + 1e-3)
         pngs.append(save_figure(fig, tmp_path / f"{as_lines}.png").read_bytes())
     assert pngs[0] == pngs[1]
+
+
+def test_a_paired_figure_of_too_few_runs_draws_its_medians_and_no_interval():
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.compare import CompareConfig, run_all
+    from robustloc.sim.plots import paired_figure
+    from robustloc.sim.report import summarise
+
+    config = CompareConfig(scenario=load_scenario("paper-2016"), strategies=("identification-d", "straight"), runs=1,
+                           steps=6)
+    summary = summarise(config, run_all(config), 0.0)
+    assert summary["strategies"]["straight"]["paired"]["6"]["median_ratio_ci"] == [None, None]
+    for quantity in ("ratio", "difference"):
+        fig = paired_figure(config, summary, quantity=quantity)
+        try:
+            (ax,) = fig.axes
+            marks = [ln for ln in ax.get_lines() if ln.get_marker() not in ("None", None, "")]
+            bars = [ln for ln in ax.get_lines() if len(ln.get_ydata()) == 2 and ln.get_ydata()[0] == ln.get_ydata()[1]]
+            assert len(marks) == 3 and not bars            # a median a checkpoint, no interval
+            assert "(none: 1 run, fewer than 6)" in ax.get_title()
+        finally:
+            plt.close(fig)
 
 
 def test_a_saved_figure_is_drawn_once_after_its_layout(tmp_path, monkeypatch):

@@ -220,7 +220,8 @@ def test_thirty_percent_claim_with_too_few_runs_to_pass_still_refutes_what_the_r
     assert "refuted whatever the runs: posterior-d: 1 divergent run(s); not refuted: uncertainty-d" in x["why"]
     r = x["rules"]
     assert r["posterior-d"]["result"] == "refuted" and r["uncertainty-d"]["result"] == "not testable"
-    assert r["uncertainty-d"]["median_ratio_ci"][0] > 0.70 and "why" not in r["uncertainty-d"]
+    assert list(r["uncertainty-d"]["median_ratio_ci"]) == [None, None] and "why" not in r["uncertainty-d"]
+    assert r["uncertainty-d"]["median_ratio"] > 0.70
     assert x["best"] == "uncertainty-d"   # the fewest divergent runs
     claim = thirty_percent_line(x, "1").partition(" Test: ")[0]
     assert "posterior-d 0." in claim and "1 divergent: refuted (1 divergent run(s))" in claim
@@ -674,7 +675,7 @@ def test_errors_of_a_millimetre_geometry_keep_their_significant_digits(tmp_path)
     range, and each printed error is summary.json's to three significant digits."""
     scenario = tmp_path / "near.toml"
     scenario.write_text('name = "near"\nsource = [0.0, 0.001]\n')
-    res = compare(str(scenario), runs=2, steps=12, strategies="identification-d,posterior-d", out=tmp_path / "o",
+    res = compare(str(scenario), runs=6, steps=12, strategies="identification-d,posterior-d", out=tmp_path / "o",
                   figures=False)
     md = (tmp_path / "o" / "summary.md").read_text()
     for name, e in res.summary["strategies"].items():

@@ -9,10 +9,13 @@ import numpy as np
 import pytest
 
 from robustloc.sim.stats import (
+    MIN_CI_RUNS,
     _signed_rank_null,
+    bootstrap_ci,
     chi2_even_quantile,
     chi2_even_sf,
     holm,
+    min_runs_for_significance,
     nees_test,
     paired_comparison,
     paired_ratio,
@@ -187,3 +190,19 @@ def test_a_median_between_runs_without_an_estimate_on_either_side_is_nan_without
         out = paired_comparison([math.inf, 0.1], [0.2, math.inf], np.random.default_rng(0), n_boot=200)
     assert math.isnan(out["median_difference"]) and out["n"] == 2
     assert out["win_rate"] == 0.5
+
+
+def test_no_bootstrap_interval_from_fewer_runs_than_a_95_percent_interval_of_a_median_needs():
+    # the range of n runs covers their median with probability 1 - 2^(1-n): below 95 % up to 5 runs
+    assert [1 - 2.0 ** (1 - n) >= 0.95 for n in range(4, 8)] == [False, False, True, True]
+    assert MIN_CI_RUNS == min_runs_for_significance(0.05) == 6
+    for n in (1, 2, 5):
+        assert all(math.isnan(v) for v in bootstrap_ci(np.arange(1.0, n + 1), np.median, np.random.default_rng(0)))
+    lo, hi = bootstrap_ci(np.arange(1.0, 7.0), np.median, np.random.default_rng(0))
+    assert 1.0 <= lo < hi <= 6.0
+    # the draws are taken all the same: an interval after one of too few runs is the one it would be anyway
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    bootstrap_ci(np.ones(3), np.median, a)
+    bootstrap_ci(np.ones(3) + 1.0, np.median, b)
+    x = np.random.default_rng(9).lognormal(size=40)
+    assert bootstrap_ci(x, np.median, a) == bootstrap_ci(x, np.median, b)
