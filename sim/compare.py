@@ -432,10 +432,23 @@ def compare_seeds(scenario: str | Scenario = "paper-2016", *, seeds: tuple[int, 
 
 
 def _seed_list(text: str) -> tuple[int, ...]:
+    """--seeds' seeds: comma-separated integers or inclusive ranges, "0,3" or "0-3" or "0-2,7"."""
+    seeds: list[int] = []
     try:
-        return tuple(int(t) for t in text.split(",") if t.strip())
+        for t in (t.strip() for t in text.split(",")):
+            if not t:
+                continue
+            first, dash, last = t.partition("-")
+            if not dash or not first.strip():          # "5", or "-5" (a negative seed: refused below)
+                seeds.append(int(t))
+                continue
+            a, b = int(first), int(last)
+            if b < a:
+                raise ConfigError(f"--seeds range {t!r} is empty: write the smaller seed first")
+            seeds += range(a, b + 1)
     except ValueError:
-        raise ConfigError(f"--seeds must be comma-separated integers, got {text!r}") from None
+        raise ConfigError(f"--seeds must be comma-separated integers or ranges (0,1,2 or 0-2), got {text!r}") from None
+    return tuple(seeds)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -471,7 +484,8 @@ def register(subparsers) -> None:
                         "--candidates, --baseline, --no-guard fill the keys the file leaves out (one the file "
                         "sets otherwise is an error); not with --scenario or --seeds")
     p.add_argument("--seeds", default=None,
-                   help="comma-separated seeds: one comparison per seed in OUT/seed-N and OUT/seeds.md side by side")
+                   help="comma-separated seeds or ranges (0,1,2 or 0-2): one comparison per seed in OUT/seed-N and "
+                        "OUT/seeds.md side by side")
     p.add_argument("--candidates", type=int, default=None,
                    help=f"candidate headings per plan (default {DEFAULT_CANDIDATES}; at least 3, the planner's "
                         "minimum)")

@@ -424,6 +424,17 @@ def test_compare_console_line_names_the_claim_it_judges(tmp_path, capsys):
                          f"does not hold ({claim['why']})")
 
 
+def test_seeds_take_ranges():
+    from robustloc.sim.compare import _seed_list
+
+    assert _seed_list("0-3") == (0, 1, 2, 3) and _seed_list("7, 0-1") == (7, 0, 1) and _seed_list("4-4") == (4,)
+    assert _seed_list("2,5") == (2, 5) and _seed_list("-1") == (-1,)      # refused by the config: non-negative
+    with pytest.raises(ConfigError, match="range '3-1' is empty"):
+        _seed_list("3-1")
+    with pytest.raises(ConfigError, match=r"integers or ranges \(0,1,2 or 0-2\), got '0-x'"):
+        _seed_list("0-x")
+
+
 def test_seeds_side_by_side(tmp_path, capsys):
     assert cli_main(["compare", "--runs", "2", "--steps", "5", "--seeds", "0,1", "--no-figures",
                      "--strategies", "identification-d,uncertainty-d", "--out", str(tmp_path)]) == 0
