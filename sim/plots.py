@@ -362,17 +362,20 @@ def crlb_figure(config, data, summary, command=None):
     steps = np.arange(1, config.steps + 1)
     col = colours(config.strategies)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 5.4))
+    drawn = {a1: False, a2: False}
     for s in config.strategies:
         crlb = data[s]["crlb"]
         err = data[s]["error"]
         c, ls = col[s]
         med = worst_case_percentile(crlb, 50, axis=0)
         a1.plot(steps, _finite_or_nan(med), color=c, ls=ls, lw=1.6, label=s)
+        drawn[a1] |= bool(np.isfinite(med).any())
         ok = np.isfinite(crlb) & np.isfinite(err) & (data[s]["observable"] == 1)    # as summary.json's crlb_ratio
         with np.errstate(invalid="ignore", divide="ignore"):
             rmse = np.sqrt(np.sum(np.where(ok, err, 0.0) ** 2, axis=0) / ok.sum(axis=0))
             bound = np.sqrt(np.sum(np.where(ok, crlb, 0.0) ** 2, axis=0) / ok.sum(axis=0))
             a2.plot(steps, rmse / bound, color=c, ls=ls, lw=1.6, label=s)
+            drawn[a2] |= bool(np.isfinite(rmse / bound).any())
     a1.set_yscale("log")
     a1.set_xlabel("step k")
     a1.set_ylabel("√tr(CRLB) of the driven path, m")
@@ -384,8 +387,12 @@ def crlb_figure(config, data, summary, command=None):
     a2.set_title("Efficiency of the estimate" if summary.get("crlb_kind") == "bound" else
                  f"Against a Gaussian-equivalent CRLB ({summary.get('bearing_noise', 'non-Gaussian')} bearings): "
                  "not a bound", fontsize=10)
-    for a in (a1, a2):
+    for a, why in ((a1, "no finite bound at any step:\nno run's path could yet localise the source"),
+                   (a2, "no run observable at any step\nwith a finite bound")):
         a.grid(which="both", alpha=0.3)
+        if not drawn[a]:        # empty axes would show nothing, over a made-up step range
+            a.set_xlim(1, max(config.steps, 2))
+            a.text(0.5, 0.5, why, ha="center", va="center", fontsize=9, transform=a.transAxes)
     a1.legend(fontsize=7, ncol=2)
     fig.suptitle(_title(config), fontsize=11)
     fig.tight_layout(rect=(0, 0.02, 1, 1))

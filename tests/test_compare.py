@@ -374,6 +374,29 @@ def test_a_paired_figure_of_too_few_runs_draws_its_medians_and_no_interval():
             plt.close(fig)
 
 
+def test_a_crlb_figure_without_any_finite_bound_says_so_over_the_steps_run(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.compare import CompareConfig, run_all
+    from robustloc.sim.plots import crlb_figure
+    from robustloc.sim.report import arrays, summarise
+
+    # a source 1e7 m away after 6 steps of 1 cm: the bearings cannot localise it, no bound is finite
+    (tmp_path / "far.toml").write_text('name = "far"\nsource = [0.0, 1e7]\n')
+    config = CompareConfig(scenario=load_scenario(str(tmp_path / "far.toml")), strategies=("identification-d",),
+                           runs=2, steps=6)
+    results = run_all(config)
+    data = arrays(results, config.strategies, 2, 6)
+    assert not np.isfinite(data["identification-d"]["crlb"]).any()
+    fig = crlb_figure(config, data, summarise(config, results, 0.0))
+    try:
+        for ax in fig.axes:
+            assert ax.get_xlim() == (1.0, 6.0)
+            assert any(t.get_text().startswith(("no finite bound", "no run observable")) for t in ax.texts)
+    finally:
+        plt.close(fig)
+
+
 def test_a_saved_figure_is_drawn_once_after_its_layout(tmp_path, monkeypatch):
     import matplotlib.figure
     import matplotlib.pyplot as plt
