@@ -106,6 +106,8 @@ class DemoResult:
     def table(self) -> str:
         nd = metre_decimals(self.initial_range)
         est = "-" if self.estimate is None else f"({self.estimate[0]:.{nd}f}, {self.estimate[1]:.{nd}f}) m"
+        if self.estimate is not None and not self.observable:
+            est += " (a placeholder: the source is not observable yet)"
         axes = "-" if self.sigma_axes is None else f"{self.sigma_axes[0]:.{nd}f} m x {self.sigma_axes[1]:.{nd}f} m"
         rows = [("estimate", est), ("true source", f"({self.source[0]:.{nd}f}, {self.source[1]:.{nd}f}) m"),
                 ("error", "-" if self.error is None else f"{self.error:.{nd}f} m"),

@@ -58,6 +58,9 @@ def test_a_demo_that_never_resolves_the_range_says_so(tmp_path):
     assert result.completed and not result.observable and result.sigma_axes is None
     assert result.estimate_reason.startswith("range not yet resolved")
     assert "observable                    no: range not yet resolved" in result.table()
+    # the estimate row says its numbers are no estimate of the source yet
+    est_row = next(ln for ln in result.table().splitlines() if ln.startswith("estimate "))
+    assert est_row.endswith(" m (a placeholder: the source is not observable yet)")
 
 
 def test_a_demo_whose_rover_fails_ends_at_once_naming_it(tmp_path, monkeypatch):
