@@ -526,6 +526,23 @@ def metre_decimals(scale: float) -> int:
     return max(4, 3 - math.floor(math.log10(scale)))
 
 
+#: the most decimals a table of errors prints (0.1 nm)
+MAX_METRE_DECIMALS = 10
+
+
+def error_decimals(summary: dict) -> int:
+    """Decimals of summary.md's errors (m): :func:`metre_decimals` of the initial range, or more
+    where the smallest median error of any strategy and checkpoint needs them for three
+    significant digits (at most :data:`MAX_METRE_DECIMALS`): paper-2016's adaptive-d ends near
+    0.6 mm, which 4 decimals printed as 0.0006 [0.0006, 0.0007]."""
+    nd = metre_decimals(summary["initial_range"])
+    errors = [v for e in summary["strategies"].values() for v in e["median_error"].values()
+              if v is not None and math.isfinite(v) and v > 0]
+    if errors:
+        nd = max(nd, 2 - math.floor(math.log10(min(errors))))
+    return min(nd, MAX_METRE_DECIMALS)
+
+
 def _p(v):
     return "–" if v is None else (f"{v:.2g}" if v >= 1e-4 else "< 1e-4")
 
@@ -637,7 +654,7 @@ def markdown(summary: dict, command: str) -> str:
              f"| divergent | final dist / initial | RMSE/√trCRLB known positions{bound_tag} "
              f"| RMSE/√trCRLB graph at truth{bound_tag} | NEES (2 ideal) | NEES test | s/run |",
              "|---|" + "---|" * (len(cps) + 9)]
-    nd = metre_decimals(summary["initial_range"])
+    nd = error_decimals(summary)
     for s, e in per.items():
         med = [_ci(e["median_error"][c], e["median_error_ci"][c], nd) for c in cps]
         lines.append(f"| {s} | " + " | ".join(med) + f" | {_f(e['mean_error'][last], nd)} | {_f(e['p95_error'][last], nd)} | "
@@ -846,7 +863,7 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
              "|---|" + "---|" * (2 * len(seeds) + 1)]
     for name in [n for n in first["strategies"] if all(n in x["strategies"] for x in summaries)]:
         med = [x["strategies"][name]["median_error"][last] for x in summaries]
-        cells = [_ci(m, x["strategies"][name]["median_error_ci"][last], metre_decimals(x["initial_range"]))
+        cells = [_ci(m, x["strategies"][name]["median_error_ci"][last], error_decimals(x))
                  for m, x in zip(med, summaries)]
         ok = [m for m in med if m]
         cells.append(_f(max(ok) / min(ok), 2) if len(ok) == len(med) else "–")

@@ -669,6 +669,23 @@ def test_the_cramer_rao_columns_are_called_bounds_only_for_gaussian_bearing_nois
     assert noise != "gaussian" or "the bearing errors are Gaussian" in md
 
 
+def test_errors_far_below_the_range_keep_their_significant_digits(tmp_path):
+    """Bearings good to 1e-6 deg: the errors (the odometry's, well under a millimetre) printed
+    with the 4 decimals of a 1 m range, as 0.0004 [0.0002, 0.0012]; summary.md now prints the
+    smallest median error to three significant digits, and every other as closely."""
+    scenario = tmp_path / "sharp.toml"
+    scenario.write_text('name = "sharp"\nbearing_bound_deg = 1e-6\n')
+    res = compare(str(scenario), runs=2, steps=12, strategies="identification-d,posterior-d", out=tmp_path / "o",
+                  figures=False)
+    smallest = min(v for e in res.summary["strategies"].values() for v in e["median_error"].values())
+    assert smallest < 1e-3
+    md = (tmp_path / "o" / "summary.md").read_text()
+    for name, e in res.summary["strategies"].items():
+        row = next(line for line in md.splitlines() if line.startswith(f"| {name} | "))
+        printed = [float(x) for x in re.findall(r"\d+\.\d+", " ".join(row.split(" | ")[1:4]))]
+        assert printed == pytest.approx([e["median_error"][c] for c in ("4", "8", "12")], rel=5e-3), row
+
+
 def test_errors_of_a_millimetre_geometry_keep_their_significant_digits(tmp_path):
     """A source 1 mm away: summary.md printed its errors with 4 decimals (0.0002 [0.0000,
     0.0004]), losing what the runs measured; the metres now take the decimals of the initial
