@@ -44,7 +44,7 @@ import numpy as np
 from robustloc.graphs.planner import kernel_loaded
 from robustloc.graphs.records import model_floors
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
-from robustloc.sim.stats import (bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
+from robustloc.sim.stats import (MIN_CI_RUNS, bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
                                  paired_comparison, steps_to_accuracy, verdict, worst_case_percentile)
 from robustloc.sim.strategies import family
 
@@ -196,7 +196,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
             reach = steps_to_accuracy(err, frac * initial_range)
             entry["steps_to_accuracy"][str(frac)] = {
                 "level": _num(frac * initial_range), "median": _num(np.median(reach)),
-                "ci": [_num(v) for v in bootstrap_ci(reach, np.median, rng)],
+                "ci": _steps_ci(reach, rng),
                 "reached": _num(np.mean(np.isfinite(reach)))}
         per[s] = entry
     baseline = getattr(config, "baseline", REFERENCE)
@@ -356,23 +356,30 @@ CLAIM_TESTS = {
 THIRTY_PERCENT = 0.70
 
 
-def _thirty_percent_rule(p: dict, divergent: int, alpha: float, testable: bool = True) -> dict:
+def _thirty_percent_rule(p: dict, divergent: int, alpha: float, runs: int, can_pass: bool = True) -> dict:
     """One uncertainty-aware rule's part of the "30 % lower" claim, from its paired statistics
     against identification-d at the last checkpoint (``p``) and its divergent runs: ``result``
     "passes" (verdict lower, i.e. Holm-adjusted Wilcoxon p < ``alpha`` with the CI below 1,
     the CI's upper end at or below 0.70 and no divergent run), "refuted" (a divergent run, or
-    the CI wholly above 0.70) or "undecided", with ``why`` unless it passes; "not testable"
-    (its numbers only, no part) when the claim is not (``testable`` False: too few runs)."""
+    the CI wholly above 0.70) or "undecided", with ``why`` unless it passes.
+
+    What ``runs`` runs can conclude: a divergent run is observed, so it refutes the rule
+    whatever the number of runs; the CI wholly above 0.70 refutes it from
+    :func:`~robustloc.sim.stats.min_runs_for_significance` (``alpha``) runs (6 at 5 %: with
+    fewer no interval of a median has 95 % coverage, the range of n runs covering it with
+    probability 1 - 2^(1-n)); passing needs the Holm-adjusted test (``can_pass`` False: too
+    few runs for it), and a rule that cannot pass and is not refuted is "not testable" (its
+    numbers only)."""
     lo, hi = p["median_ratio_ci"]
     known = lo is not None and hi is not None
     x = {"median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
          "wilcoxon_p_holm": p["wilcoxon_p_holm"], "divergent_runs": divergent}
-    if not testable:
-        return x | {"result": "not testable"}
     if divergent:
         return x | {"result": "refuted", "why": f"{divergent} divergent run(s)"}
-    if known and lo > THIRTY_PERCENT:
+    if known and lo > THIRTY_PERCENT and runs >= min_runs_for_significance(alpha):
         return x | {"result": "refuted", "why": f"the CI [{_f(lo, 3)}, {_f(hi, 3)}] is wholly above 0.70"}
+    if not can_pass:
+        return x | {"result": "not testable"}
     if p["verdict"] == "lower" and known and hi <= THIRTY_PERCENT:
         return x | {"result": "passes"}
     if not known or hi > THIRTY_PERCENT:
@@ -405,15 +412,18 @@ def claims(summary: dict) -> dict:
       Holm-adjusted Wilcoxon p < ALPHA) holds, "higher" does not hold;
     - 30 % lower: every uncertainty-aware rule is judged (:func:`_thirty_percent_rule`): it
       passes with a "lower" verdict, the upper end of its ratio CI at or below 0.70 and no
-      divergent run, and is refuted by a divergent run (observed) or a CI whose lower end is
-      above 0.70 (the CI excludes the claimed region). The claim holds when any rule passes
-      (``passing`` names them; the p-values are Holm-adjusted over every strategy, the 0.70
-      end of each CI is not: docs/science.md), does not hold when every rule is refuted, else
-      is not significant (``why``: each undecided rule's reason); ``rules`` has each rule's
-      verdict and ``best`` the rule the line shows (the passing one with the smallest ratio,
-      else the undecided one with the fewest divergent runs, then the smallest ratio). Both
-      need the runs at which the Holm-adjusted exact signed-rank test over those strategies
-      can reach p < ALPHA, and identification-d run.
+      divergent run, and is refuted by a divergent run (observed, so at any number of runs)
+      or a CI whose lower end is above 0.70 (the CI excludes the claimed region; from 6 runs
+      at 5 %). The claim holds when any rule passes (``passing`` names them; the p-values are
+      Holm-adjusted over every strategy, the 0.70 end of each CI is not: docs/science.md),
+      does not hold when every rule is refuted, else is not significant (``why``: each
+      undecided rule's reason); ``rules`` has each rule's verdict and ``best`` the rule the
+      line shows (the passing one with the smallest ratio, else the undecided one with the
+      fewest divergent runs, then the smallest ratio). Both need identification-d run; the
+      error claims, and the 30 % claim's "holds", need the runs at which the Holm-adjusted
+      exact signed-rank test over those strategies can reach p < ALPHA. With fewer the 30 %
+      claim still does not hold when every rule is refuted, and is otherwise not testable
+      (``why`` names the rules already refuted).
     """
     per = summary["strategies"]
     initial = summary["initial_range"]
@@ -466,10 +476,11 @@ def claims(summary: dict) -> dict:
         out["best_30_percent_lower"] = _untestable(error_why, best=None, test=CLAIM_TESTS["30"])
     aware = [(s, p) for s, p in aware if p is not None and p["median_ratio"] is not None]
     if aware:
-        rules = {s: _thirty_percent_rule(p, per[s]["divergent_runs"], summary["alpha"], error_why is None)
+        rules = {s: _thirty_percent_rule(p, per[s]["divergent_runs"], summary["alpha"], summary["runs"],
+                                         error_why is None)
                  for s, p in aware}
         passing = sorted((s for s in rules if rules[s]["result"] == "passes"), key=lambda s: rules[s]["median_ratio"])
-        open_ = [s for s in rules if rules[s]["result"] == "undecided"]
+        open_ = [s for s in rules if rules[s]["result"] in ("undecided", "not testable")]
         # the rule whose numbers the claim's line shows: the passing one with the smallest ratio, else
         # the undecided (else refuted, or not testable) one with the fewest divergent runs, then the
         # smallest ratio
@@ -479,13 +490,17 @@ def claims(summary: dict) -> dict:
         numbers = {"best": best, "median_ratio": x["median_ratio"], "median_ratio_ci": x["median_ratio_ci"],
                    "wilcoxon_p_holm": x["wilcoxon_p_holm"], "divergent_runs": x["divergent_runs"],
                    "passing": passing, "rules": rules, "test": CLAIM_TESTS["30"]}
-        if error_why is not None:
-            out["best_30_percent_lower"] = _untestable(error_why, **numbers)
+        def reasons(names):
+            return "; ".join(f"{s}: {rules[s]['why']}" for s in names)
+        refuted = [s for s in rules if rules[s]["result"] == "refuted"]
+        refuted_by = None if open_ or passing else f"every uncertainty-aware rule is refuted: {reasons(rules)}"
+        if error_why is not None and refuted_by is None:
+            # no rule can pass with these runs, and not every rule is refuted (which needs no test)
+            out["best_30_percent_lower"] = _untestable(
+                error_why + (f"; refuted whatever the runs: {reasons(refuted)}; not refuted: {', '.join(open_)}"
+                             if refuted else ""), **numbers)
         else:
-            def reasons(names):
-                return "; ".join(f"{s}: {rules[s]['why']}" for s in names)
             why = f"no uncertainty-aware rule passes, and {reasons(open_)}" if open_ else ""
-            refuted_by = None if open_ or passing else f"every uncertainty-aware rule is refuted: {reasons(rules)}"
             out["best_30_percent_lower"] = numbers | _judged(bool(passing), refuted_by is not None, why, refuted_by)
     return out
 
@@ -511,6 +526,23 @@ def metre_decimals(scale: float) -> int:
     return max(4, 3 - math.floor(math.log10(scale)))
 
 
+#: the most decimals a table of errors prints (0.1 nm)
+MAX_METRE_DECIMALS = 10
+
+
+def error_decimals(summary: dict) -> int:
+    """Decimals of summary.md's errors (m): :func:`metre_decimals` of the initial range, or more
+    where the smallest median error of any strategy and checkpoint needs them for three
+    significant digits (at most :data:`MAX_METRE_DECIMALS`): paper-2016's adaptive-d ends near
+    0.6 mm, which 4 decimals printed as 0.0006 [0.0006, 0.0007]."""
+    nd = metre_decimals(summary["initial_range"])
+    errors = [v for e in summary["strategies"].values() for v in e["median_error"].values()
+              if v is not None and math.isfinite(v) and v > 0]
+    if errors:
+        nd = max(nd, 2 - math.floor(math.log10(min(errors))))
+    return min(nd, MAX_METRE_DECIMALS)
+
+
 def _p(v):
     return "–" if v is None else (f"{v:.2g}" if v >= 1e-4 else "< 1e-4")
 
@@ -525,6 +557,21 @@ def _nees_cell(t) -> str:
 
 def _steps(v, steps):
     return f"> {steps}" if v is None else f"{v:.0f}"
+
+
+def _steps_ci(reach, rng) -> list | None:
+    """summary.json's CI of the median steps to reach a level: null ends where not reached
+    (inf), the whole CI null with too few runs for one (stats.bootstrap_ci)."""
+    ci = bootstrap_ci(reach, np.median, rng)
+    return None if np.size(reach) < MIN_CI_RUNS else [_num(v) for v in ci]
+
+
+def _steps_cell(entry: dict, steps: int) -> str:
+    """summary.md's cell of steps to reach a level: the median [CI] ("> steps": not reached)."""
+    median = _steps(entry["median"], steps)
+    if entry["ci"] is None:
+        return f"{median} [–, –]"
+    return f"{median} [{_steps(entry['ci'][0], steps)}, {_steps(entry['ci'][1], steps)}]"
 
 
 def _fleet_text(vehicles: int) -> str:
@@ -600,12 +647,14 @@ def markdown(summary: dict, command: str) -> str:
               f"{summary['machine']} (1-min load average {summary['load_average_1min_at_end']} at the end; "
               f"CPU time of the runs {summary['cpu_seconds']:.1f} s)."), "",
              (f"Errors in m (initial range {summary['initial_range']:.3g} m). Divergent = final error > "
-              f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: bootstrap 95 % CI over runs."), "",
+              f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: bootstrap 95 % CI over runs"
+              + (f" (none, –, with fewer than {MIN_CI_RUNS} runs: the range of n runs covers their median with "
+                 "probability 1 − 2^(1−n), below 95 %)" if summary["runs"] < MIN_CI_RUNS else "") + "."), "",
              "| strategy | " + " | ".join(f"median err @{c}" for c in cps) + f" | mean err @{last} | p95 err @{last} "
              f"| divergent | final dist / initial | RMSE/√trCRLB known positions{bound_tag} "
              f"| RMSE/√trCRLB graph at truth{bound_tag} | NEES (2 ideal) | NEES test | s/run |",
              "|---|" + "---|" * (len(cps) + 9)]
-    nd = metre_decimals(summary["initial_range"])
+    nd = error_decimals(summary)
     for s, e in per.items():
         med = [_ci(e["median_error"][c], e["median_error_ci"][c], nd) for c in cps]
         lines.append(f"| {s} | " + " | ".join(med) + f" | {_f(e['mean_error'][last], nd)} | {_f(e['p95_error'][last], nd)} | "
@@ -657,8 +706,7 @@ def markdown(summary: dict, command: str) -> str:
         base_steps = per[baseline]["steps_to_accuracy"] if baseline in per else None
         if base_steps is not None:
             cells = ["1", ] * (len(cps) - 1) + ["1 (baseline)", "0", "–", "–", "–"]
-            cells += [f"{_steps(base_steps[str(a)]['median'], steps)} [{_steps(base_steps[str(a)]['ci'][0], steps)}, "
-                      f"{_steps(base_steps[str(a)]['ci'][1], steps)}]" for a in levels]
+            cells += [_steps_cell(base_steps[str(a)], steps) for a in levels]
             lines.append(f"| {baseline} | " + " | ".join(cells) + " |")
         for s in paired:
             pb = per[s]["paired"]
@@ -669,8 +717,7 @@ def markdown(summary: dict, command: str) -> str:
                       q["median_difference_ci"], nd), _ci(q["win_rate"], q["win_rate_ci"], 2),
                       _p(q["wilcoxon_p_holm"]), f"**{v}**" if v != "not significant" else v]
             st = per[s]["steps_to_accuracy"]
-            cells += [f"{_steps(st[str(a)]['median'], steps)} [{_steps(st[str(a)]['ci'][0], steps)}, "
-                      f"{_steps(st[str(a)]['ci'][1], steps)}]" for a in levels]
+            cells += [_steps_cell(st[str(a)], steps) for a in levels]
             lines.append(f"| {s} | " + " | ".join(cells) + " |")
     lines += oracle_markdown(summary)
     lines += ["", "## The paper's claims, checked", "",
@@ -678,7 +725,9 @@ def markdown(summary: dict, command: str) -> str:
                "it does not hold only when the data refute it (significant the other way, or the CI wholly "
                "outside the claimed region); otherwise it is not significant, with what the interval still allows. "
                f"A claim is judged only where this run can refute it: the paired claims need the runs at which "
-               f"the Holm-adjusted exact signed-rank test can reach p < {summary['alpha']:g}, the shape claims at "
+               f"the Holm-adjusted exact signed-rank test can reach p < {summary['alpha']:g} (the 30 % claim only "
+               f"to hold: a divergent run refutes a rule whatever the runs, a CI wholly above 0.70 from "
+               f"{min_runs_for_significance(summary['alpha'])} runs), the shape claims at "
                f"least {min_runs_for_significance(summary['alpha'])} runs and a path of "
                f"{MIN_SHAPE_PATH:.2f} x the initial range; otherwise **not testable**, with the reason."), ""]
     c = summary["claims"]
@@ -814,7 +863,7 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
              "|---|" + "---|" * (2 * len(seeds) + 1)]
     for name in [n for n in first["strategies"] if all(n in x["strategies"] for x in summaries)]:
         med = [x["strategies"][name]["median_error"][last] for x in summaries]
-        cells = [_ci(m, x["strategies"][name]["median_error_ci"][last], metre_decimals(x["initial_range"]))
+        cells = [_ci(m, x["strategies"][name]["median_error_ci"][last], error_decimals(x))
                  for m, x in zip(med, summaries)]
         ok = [m for m in med if m]
         cells.append(_f(max(ok) / min(ok), 2) if len(ok) == len(med) else "–")
