@@ -24,6 +24,7 @@ from test_faults_reboot import Rovers
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
+from robustloc.graphs.criteria import covariance_criteria
 from robustloc.bridges.zenoh_session import ZenohSettings, make_config, open_session
 from robustloc.service.config import ServiceConfig
 from robustloc.service import daemon
@@ -72,6 +73,12 @@ def burst_bearings(svc: Service, n: int, sensor: str = "burst") -> list[bytes]:
                     sensor=sensor, seq=1 + i).to_bytes() for i, e in enumerate(noise)]
 
 
+def _ranged(snap) -> bool:
+    """The estimate gives the source a range within half of it (2 sigma, the intake's bound)."""
+    cov = None if snap is None or snap.source is None else snap.known_cov
+    return cov is not None and 2.0 * float(covariance_criteria(cov)["e"]) < 0.5 * math.hypot(*snap.source)
+
+
 @pytest.mark.parametrize("shallow", [False, True], ids=["deep-queue", "pushing-back"])
 def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing(tmp_path, monkeypatch, shallow):
     """12 000 bearings put by a BLOCK publisher on the SITL's own session while the mission
@@ -97,7 +104,12 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
     behind_targets: list[bool] = []
     try:
         with Service(config, session=pair.a) as svc, sitl:
-            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 60), "the mission did not start"
+            # and until the source has a range: a late bearing goes onto the pose nearest its
+            # time, refused when that pose is farther off than the bearing tells (sigma times the
+            # least range the estimate allows; the 1 mm arrival tolerance before any estimate),
+            # and on a loaded machine the mission moves on past the burst's stamp while it drains
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3 and _ranged(svc.core.snapshot), 120), \
+                "the mission did not start, or its source has no range yet"
             link = svc.links[1]
             send = link.send
 
