@@ -23,8 +23,9 @@
  *   (los_on 0 and radius 0: the guard allows every heading)
  *
  * Also here: leg (the expected family's leg recursion), update (the other vehicles'
- * pending bearings in one Kalman update) and the source-only solve of graphs/batch.py (chi2,
- * refine, pairwise_sum), each described where it is defined below.
+ * pending bearings in one Kalman update), uncertainty (criteria.py's U U^T sums) and the
+ * source-only solve of graphs/batch.py (chi2, refine, pairwise_sum), each described where it
+ * is defined below.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -694,6 +695,81 @@ release:
     return result;
 }
 
+/* ---------------------------------------------------------------------------------------------
+ * uncertainty(j, q, source, u, bearing_std, var_f, out): the sums of graphs/criteria.py's
+ * uncertainty_parts (U U^T's statistics after K bearings) in one pass, operation for
+ * operation its numpy expressions': S_k = cumsum(Q) (the first row copied, then added in
+ * order), the two einsums "kab,kb->ka" as (0 + x_0 y_0) + x_1 y_1, the row sum of j * S j
+ * as (0 + p_0) + p_1, T_k = cumsum(j_k (S_k j_k)^T), and b = sum_k [(T_{k-1} j_k) j_k^T +
+ * j_k (T_{k-1} j_k)^T + w_kk j_k j_k^T] added in order from 0 (np.sum over the first axis).
+ * rho_k = cos m_k d_x + sin m_k d_y with cos m_k = -j_k1 and sin m_k = j_k0 (the rows
+ * [sin m, -cos m] from numpy: negation is exact); w_kk = sum(j S j) + (rho sigma_m)^2 + var_f.
+ * j (K, 2), q (K, 2, 2), source (2,), u (K, 2), out (12,): b, t (= T_K) and s_last (= S_K),
+ * each 2x2 in C order; K >= 1. criteria.py checks these sums against its numpy path.
+ * ------------------------------------------------------------------------------------------- */
+static PyObject *uncertainty(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "uncertainty(j, q, source, u, bearing_std, var_f, out)");
+        return NULL;
+    }
+    const double bs = PyFloat_AsDouble(args[4]);
+    if (PyErr_Occurred()) return NULL;
+    const double var_f = PyFloat_AsDouble(args[5]);
+    if (PyErr_Occurred()) return NULL;
+    Py_buffer v[5];
+    const int idx[5] = {0, 1, 2, 3, 6};
+    int got = 0;
+    for (; got < 5; got++)
+        if (get(args[idx[got]], &v[got], got == 4, "array") < 0) break;
+    PyObject *result = NULL;
+    if (got < 5) goto done;
+    const Py_ssize_t n = v[0].len / 16;
+    if (n < 1 || v[0].len != n * 16 || v[1].len != n * 32 || v[2].len != 16 || v[3].len != n * 16
+        || v[4].len != 12 * 8) {
+        PyErr_SetString(PyExc_ValueError, "uncertainty: j and u must be (K, 2), q (K, 2, 2), K >= 1, "
+                                          "source 2, out 12");
+        goto done;
+    }
+    const double *j = v[0].buf, *q = v[1].buf, *src = v[2].buf, *u = v[3].buf;
+    double *out = v[4].buf;
+    double c[4], t[4] = {0.0, 0.0, 0.0, 0.0}, b[4] = {0.0, 0.0, 0.0, 0.0};
+    for (Py_ssize_t k = 0; k < n; k++) {
+        const double *qk = q + 4 * k;
+        const double j0 = j[2 * k], j1 = j[2 * k + 1];
+        if (k == 0)
+            for (int i = 0; i < 4; i++) c[i] = qk[i];
+        else
+            for (int i = 0; i < 4; i++) c[i] = c[i] + qk[i];
+        const double sj0 = (0.0 + c[0] * j0) + c[1] * j1, sj1 = (0.0 + c[2] * j0) + c[3] * j1;
+        /* T_{k-1} j_k, before this row's outer product joins T */
+        const double tj0 = (0.0 + t[0] * j0) + t[1] * j1, tj1 = (0.0 + t[2] * j0) + t[3] * j1;
+        const double o[4] = {j0 * sj0, j0 * sj1, j1 * sj0, j1 * sj1};
+        if (k == 0)
+            for (int i = 0; i < 4; i++) t[i] = o[i];
+        else
+            for (int i = 0; i < 4; i++) t[i] = t[i] + o[i];
+        const double rho = -j1 * (src[0] - u[2 * k]) + j0 * (src[1] - u[2 * k + 1]);
+        const double r = rho * bs;
+        const double w = (((0.0 + j0 * sj0) + j1 * sj1) + r * r) + var_f;
+        const double jj[4] = {j0 * j0, j0 * j1, j1 * j0, j1 * j1};
+        const double cr[4] = {tj0 * j0, tj0 * j1, tj1 * j0, tj1 * j1};     /* (T j) j^T */
+        const double x[4] = {(cr[0] + cr[0]) + w * jj[0], (cr[1] + cr[2]) + w * jj[1],
+                             (cr[2] + cr[1]) + w * jj[2], (cr[3] + cr[3]) + w * jj[3]};
+        for (int i = 0; i < 4; i++) b[i] = b[i] + x[i];
+    }
+    for (int i = 0; i < 4; i++) {
+        out[i] = b[i];
+        out[4 + i] = t[i];
+        out[8 + i] = c[i];
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    for (int a = 0; a < got; a++) PyBuffer_Release(&v[a]);
+    return result;
+}
+
 /* pairwise_sum(a) -> float: np_sum of a float64 buffer (batch.py's check and the tests) */
 static PyObject *pairwise_sum(PyObject *self, PyObject *arg) {
     (void)self;
@@ -715,6 +791,8 @@ static PyMethodDef methods[] = {
      "chi2(points, u, m, sigma, loss, k, out, block): the bearings' chi^2 at each source, into out"},
     {"refine", (PyCFunction)(void (*)(void))refine, METH_FASTCALL,
      "refine(sx, sy, u, m, sigma, loss, k, iterations) -> (sx, sy, chi2): damped robust Gauss-Newton of the source"},
+    {"uncertainty", (PyCFunction)(void (*)(void))uncertainty, METH_FASTCALL,
+     "uncertainty(j, q, source, u, bearing_std, var_f, out): uncertainty_parts' b, t and s_last into out (12,)"},
     {"pairwise_sum", pairwise_sum, METH_O, "pairwise_sum(a) -> np.sum of a float64 buffer, as numpy sums it"},
     {NULL, NULL, 0, NULL},
 };

@@ -1,7 +1,8 @@
 """Identifiability criteria, identification and uncertainty matrices (Massein et al. 2016, §2.3-2.4, §3.2).
 
 Frames and units: world frame of DESIGN §2 (x north, y east, metres); azimuths in rad
-from +x toward +y. Every function is pure numpy and broadcasts over leading axes.
+from +x toward +y. Every function is pure numpy and broadcasts over leading axes (the sums
+of :func:`uncertainty_parts` also run in the planner's compiled kernel, the same bits).
 
 Singular-value criteria (paper §2.3), on the singular values s_1 >= ... >= s_L of a matrix M:
 
@@ -425,6 +426,9 @@ def uncertainty_parts(source, positions, azimuths, step_covs, bearing_std: float
     u = np.asarray(positions, dtype=float)
     m = np.asarray(azimuths, dtype=float)
     j = identification_row(m)                                   # (K, 2)
+    sums = _compiled_uncertainty_sums(j, step_covs, source, u, bearing_std, model_sigma)
+    if sums is not None:
+        return UncertaintyParts(normal=j.T @ j, b=sums[0:2], t=sums[2:4], s_last=sums[4:6])
     cum = np.cumsum(np.asarray(step_covs, dtype=float), axis=0)  # S_k (K, 2, 2)
     sj = np.einsum("kab,kb->ka", cum, j)                        # S_k j_k
     # T_k (prefix sums of j_i (S_i j_i)^T ... ) -- we need T_{k-1} j_k for k = 1..K
@@ -437,6 +441,26 @@ def uncertainty_parts(source, positions, azimuths, step_covs, bearing_std: float
     cross = tj[:, :, None] * j[:, None, :]                      # (T j) j^T
     b = np.sum(cross + np.swapaxes(cross, 1, 2) + w_kk[:, None, None] * (j[:, :, None] * j[:, None, :]), axis=0)
     return UncertaintyParts(normal=j.T @ j, b=b, t=t_cum[-1], s_last=cum[-1])
+
+
+def _compiled_uncertainty_sums(j, step_covs, source, u, bearing_std, model_sigma) -> np.ndarray | None:
+    """b, t and s_last of :func:`uncertainty_parts` stacked (6, 2), from the compiled kernel
+    (graphs/_plankernel.c ``uncertainty``: the numpy expressions below, operation for
+    operation); None when the numpy path runs (no kernel, K = 0, other shapes, an array
+    ``bearing_std``)."""
+    from robustloc.graphs import planner      # the kernel's one home (planner imports this module)
+
+    kernel = planner._kernel
+    if kernel is None or j.ndim != 2 or j.shape[0] == 0 or np.ndim(bearing_std) or np.ndim(model_sigma):
+        return None
+    q = np.ascontiguousarray(step_covs, dtype=float)
+    u = np.ascontiguousarray(u, dtype=float)
+    s = np.ascontiguousarray(source, dtype=float)
+    if q.shape != (len(j), 2, 2) or u.shape != j.shape or s.shape != (2,):
+        return None
+    out = np.empty((6, 2))
+    kernel.uncertainty(j, q, s, u, float(bearing_std), float(model_sigma ** 2), out)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ from robustloc.graphs.criteria import (
     step_covariances,
     uncertainty_covariance,
     uncertainty_matrix,
+    uncertainty_parts,
 )
 from robustloc.graphs.models import MotionNoise, azimuth
 
@@ -278,3 +279,35 @@ def test_u_ut_is_first_order_covariance_monte_carlo():
     rel_indep = np.linalg.norm(cov_mc - cov_indep) / np.linalg.norm(cov_pred)
     print(f"independent-positions prediction: relative difference {rel_indep:.3f}")
     assert rel_indep > 0.5
+
+
+def test_compiled_uncertainty_parts_are_the_numpy_path_bit_for_bit(monkeypatch):
+    """uncertainty_parts' sums from the compiled kernel (graphs/_plankernel.c) are the numpy
+    expressions' to the bit, signs of zero included: K from 1 to 3000, the start's zero step,
+    step covariances from a motion model and random ones over 40 decades, with and without
+    a model sigma."""
+    from robustloc.graphs import planner
+
+    kernel = planner._kernel
+    assert kernel is not None, "graphs/_plankernel.c is not built: pip install -e . (make venv)"
+    rng = np.random.default_rng(5)
+    for i, k in enumerate((1, 2, 3, 7, 8, 9, 20, 64, 121, 200, 517, 3000) * 4):
+        u = np.cumsum(rng.normal(size=(k, 2)) * np.exp(rng.uniform(-5.0, 5.0)), axis=0)
+        m = rng.uniform(-4.0, 4.0, k)
+        src = rng.normal(size=2) * 100.0
+        if i % 2:
+            q = step_covariances(u, MotionNoise())
+        else:
+            q = rng.normal(size=(k, 2, 2)) * np.exp(rng.uniform(-20.0, 20.0, (k, 1, 1)))
+            q[0] = 0.0
+        sigma, model = float(rng.uniform(1e-3, 0.2)), (0.0, 0.01)[i % 3 == 0]
+        got = []
+        for kern in (kernel, None):
+            monkeypatch.setattr(planner, "_kernel", kern)
+            got.append(uncertainty_parts(src, u, m, q, sigma, model))
+        for name in ("normal", "b", "t", "s_last"):
+            a, b = getattr(got[0], name), getattr(got[1], name)
+            assert np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b)), (i, k, name)
+    with pytest.raises(ValueError):
+        kernel.uncertainty(np.zeros((3, 2)), np.zeros((2, 2, 2)), np.zeros(2), np.zeros((3, 2)), 0.1, 0.0,
+                           np.empty(12))
