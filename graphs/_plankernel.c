@@ -23,9 +23,9 @@
  *   (los_on 0 and radius 0: the guard allows every heading)
  *
  * Also here: leg (the expected family's leg recursion), update (the other vehicles'
- * pending bearings in one Kalman update), uncertainty (criteria.py's U U^T sums) and the
- * source-only solve of graphs/batch.py (chi2, refine, pairwise_sum), each described where it
- * is defined below.
+ * pending bearings in one Kalman update), steps and uncertainty (criteria.py's step
+ * covariances and U U^T sums) and the source-only solve of graphs/batch.py (chi2, refine,
+ * pairwise_sum), each described where it is defined below.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -696,6 +696,54 @@ release:
 }
 
 /* ---------------------------------------------------------------------------------------------
+ * steps(cos, sin, r, rel_std, heading_std, out): criteria.step_covariances' Q_k (models.py's
+ * MotionNoise.step_covariance_terms on arrays, operation for operation): for the K - 1 steps
+ * of headings whose cosines and sines are given (numpy's) and lengths r, var_r =
+ * (r rel_std)^2, var_t = (r heading_std)^2, Q = [[var_r c^2 + var_t s^2, (var_r - var_t) c s],
+ * [., var_r s^2 + var_t c^2]]; out (K, 2, 2), Q_1 = 0. float64, C order.
+ * ------------------------------------------------------------------------------------------- */
+static PyObject *steps(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "steps(cos, sin, r, rel_std, heading_std, out)");
+        return NULL;
+    }
+    const double rel = PyFloat_AsDouble(args[3]);
+    if (PyErr_Occurred()) return NULL;
+    const double hdg = PyFloat_AsDouble(args[4]);
+    if (PyErr_Occurred()) return NULL;
+    Py_buffer v[4];
+    const int idx[4] = {0, 1, 2, 5};
+    int got = 0;
+    for (; got < 4; got++)
+        if (get(args[idx[got]], &v[got], got == 3, "array") < 0) break;
+    PyObject *result = NULL;
+    if (got < 4) goto done;
+    const Py_ssize_t n = v[0].len / 8;
+    if (v[1].len != v[0].len || v[2].len != v[0].len || v[3].len != (n + 1) * 32) {
+        PyErr_SetString(PyExc_ValueError, "steps: cos, sin and r of one length n, out (n + 1, 2, 2)");
+        goto done;
+    }
+    const double *ca = v[0].buf, *sa = v[1].buf, *r = v[2].buf;
+    double *out = v[3].buf;
+    for (int i = 0; i < 4; i++) out[i] = 0.0;
+    for (Py_ssize_t k = 0; k < n; k++) {
+        const double a = r[k] * rel, b = r[k] * hdg;
+        const double var_r = a * a, var_t = b * b;
+        const double cc = ca[k] * ca[k], ss = sa[k] * sa[k], cs = ca[k] * sa[k];
+        double *q = out + 4 * (k + 1);
+        q[0] = var_r * cc + var_t * ss;
+        q[1] = q[2] = (var_r - var_t) * cs;
+        q[3] = var_r * ss + var_t * cc;
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    for (int a = 0; a < got; a++) PyBuffer_Release(&v[a]);
+    return result;
+}
+
+/* ---------------------------------------------------------------------------------------------
  * uncertainty(j, q, source, u, bearing_std, var_f, out): the sums of graphs/criteria.py's
  * uncertainty_parts (U U^T's statistics after K bearings) in one pass, operation for
  * operation its numpy expressions': S_k = cumsum(Q) (the first row copied, then added in
@@ -791,6 +839,8 @@ static PyMethodDef methods[] = {
      "chi2(points, u, m, sigma, loss, k, out, block): the bearings' chi^2 at each source, into out"},
     {"refine", (PyCFunction)(void (*)(void))refine, METH_FASTCALL,
      "refine(sx, sy, u, m, sigma, loss, k, iterations) -> (sx, sy, chi2): damped robust Gauss-Newton of the source"},
+    {"steps", (PyCFunction)(void (*)(void))steps, METH_FASTCALL,
+     "steps(cos, sin, r, rel_std, heading_std, out): step_covariances' Q_k into out (K, 2, 2)"},
     {"uncertainty", (PyCFunction)(void (*)(void))uncertainty, METH_FASTCALL,
      "uncertainty(j, q, source, u, bearing_std, var_f, out): uncertainty_parts' b, t and s_last into out (12,)"},
     {"pairwise_sum", pairwise_sum, METH_O, "pairwise_sum(a) -> np.sum of a float64 buffer, as numpy sums it"},

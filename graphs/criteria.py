@@ -2,7 +2,8 @@
 
 Frames and units: world frame of DESIGN §2 (x north, y east, metres); azimuths in rad
 from +x toward +y. Every function is pure numpy and broadcasts over leading axes (the sums
-of :func:`uncertainty_parts` also run in the planner's compiled kernel, the same bits).
+of :func:`uncertainty_parts` and :func:`step_covariances` also run in the planner's compiled
+kernel, the same bits).
 
 Singular-value criteria (paper §2.3), on the singular values s_1 >= ... >= s_L of a matrix M:
 
@@ -324,6 +325,15 @@ def step_covariances(positions, motion: MotionNoise) -> np.ndarray:
     and length read from the believed positions).
     """
     u = _finite_array(positions, "positions", shape_tail=(2,), ndim=2)
+    kernel = _compiled()
+    if kernel is not None and u.shape[0] > 1:
+        # the same terms in one pass of the compiled kernel (its cosines and sines numpy's)
+        d = np.diff(u, axis=0)
+        a = np.arctan2(d[:, 1], d[:, 0])
+        q = np.empty((u.shape[0], 2, 2))
+        kernel.steps(np.cos(a), np.sin(a), np.hypot(d[:, 0], d[:, 1]), float(motion.step_rel_std),
+                     float(motion.heading_std), q)
+        return q
     q = np.zeros((u.shape[0], 2, 2))
     if u.shape[0] > 1:
         d = np.diff(u, axis=0)
@@ -443,14 +453,19 @@ def uncertainty_parts(source, positions, azimuths, step_covs, bearing_std: float
     return UncertaintyParts(normal=j.T @ j, b=b, t=t_cum[-1], s_last=cum[-1])
 
 
+def _compiled():
+    """The planner's compiled kernel (graphs/_plankernel.c), or None: its numpy paths run."""
+    from robustloc.graphs import planner      # the kernel's one home (planner imports this module)
+
+    return planner._kernel
+
+
 def _compiled_uncertainty_sums(j, step_covs, source, u, bearing_std, model_sigma) -> np.ndarray | None:
     """b, t and s_last of :func:`uncertainty_parts` stacked (6, 2), from the compiled kernel
     (graphs/_plankernel.c ``uncertainty``: the numpy expressions below, operation for
     operation); None when the numpy path runs (no kernel, K = 0, other shapes, an array
     ``bearing_std``)."""
-    from robustloc.graphs import planner      # the kernel's one home (planner imports this module)
-
-    kernel = planner._kernel
+    kernel = _compiled()
     if kernel is None or j.ndim != 2 or j.shape[0] == 0 or np.ndim(bearing_std) or np.ndim(model_sigma):
         return None
     q = np.ascontiguousarray(step_covs, dtype=float)

@@ -282,10 +282,11 @@ def test_u_ut_is_first_order_covariance_monte_carlo():
 
 
 def test_compiled_uncertainty_parts_are_the_numpy_path_bit_for_bit(monkeypatch):
-    """uncertainty_parts' sums from the compiled kernel (graphs/_plankernel.c) are the numpy
-    expressions' to the bit, signs of zero included: K from 1 to 3000, the start's zero step,
-    step covariances from a motion model and random ones over 40 decades, with and without
-    a model sigma."""
+    """step_covariances and uncertainty_parts' sums from the compiled kernel
+    (graphs/_plankernel.c) are the numpy expressions' to the bit, signs of zero included: K
+    from 1 to 3000, the start's zero step, step covariances from motion models (zero
+    noise, repeated positions) and random ones over 40 decades, with and without a model
+    sigma."""
     from robustloc.graphs import planner
 
     kernel = planner._kernel
@@ -296,7 +297,14 @@ def test_compiled_uncertainty_parts_are_the_numpy_path_bit_for_bit(monkeypatch):
         m = rng.uniform(-4.0, 4.0, k)
         src = rng.normal(size=2) * 100.0
         if i % 2:
-            q = step_covariances(u, MotionNoise())
+            motion = MotionNoise(*((0.01, math.radians(0.1)), (0.0, 0.0), (0.3, 0.5))[i % 3])
+            if i % 5 == 0 and k > 2:
+                u[1] = u[2]                     # a zero step
+            q = step_covariances(u, motion)
+            monkeypatch.setattr(planner, "_kernel", None)
+            q_numpy = step_covariances(u, motion)
+            monkeypatch.setattr(planner, "_kernel", kernel)
+            assert np.array_equal(q, q_numpy) and np.array_equal(np.signbit(q), np.signbit(q_numpy)), (i, k)
         else:
             q = rng.normal(size=(k, 2, 2)) * np.exp(rng.uniform(-20.0, 20.0, (k, 1, 1)))
             q[0] = 0.0
@@ -308,6 +316,8 @@ def test_compiled_uncertainty_parts_are_the_numpy_path_bit_for_bit(monkeypatch):
         for name in ("normal", "b", "t", "s_last"):
             a, b = getattr(got[0], name), getattr(got[1], name)
             assert np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b)), (i, k, name)
+    with pytest.raises(ValueError):
+        kernel.steps(np.zeros(2), np.zeros(2), np.zeros(3), 0.1, 0.1, np.empty((3, 2, 2)))
     with pytest.raises(ValueError):
         kernel.uncertainty(np.zeros((3, 2)), np.zeros((2, 2, 2)), np.zeros(2), np.zeros((3, 2)), 0.1, 0.0,
                            np.empty(12))
