@@ -265,7 +265,7 @@ def keyframes(walk: "RandomWalk", anchor: int, source, rows: np.ndarray | None) 
     d = np.asarray(source, dtype=float) - dr[1:]
     rho2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
     gq = (dcum[:, 0] * d[:, 1] ** 2 - 2.0 * dcum[:, 1] * d[:, 0] * d[:, 1] + dcum[:, 3] * d[:, 0] ** 2) / rho2**2
-    g_cum = np.r_[0.0, np.cumsum(np.maximum(gq, 0.0))]
+    g_cum = np.concatenate(([0.0], np.cumsum(np.maximum(gq, 0.0))))
     w_pose = np.zeros(anchor + 1)
     if rows is not None and len(rows):
         p = rows[:, 0].astype(np.int64)
@@ -408,17 +408,17 @@ class _Frame:
         self.shift = self.ua[:2] - walk.dr[anchor]
         self.v = self.s_a_inv @ self.shift
         inner = keyframes(walk, anchor, self.src, rows)
-        inner = inner[np.r_[True, np.diff(inner) > 0] & (inner > 0) & (inner < anchor)]
+        inner = inner[np.concatenate(([True], np.diff(inner) > 0)) & (inner > 0) & (inner < anchor)]
         if 0 < anchor and np.trace(walk.covariance(0)) > START_KEYFRAME * np.trace(self.s_a):
             # an uncertain start is a keyframe of the bridge like the others, after a fixed
             # point of no variance at the start's mean (index -1: S = 0, deviation 0)
-            self.inner = np.r_[0, inner]
-            self.kf = np.r_[-1, self.inner, anchor]
-            self.cum_kf = np.r_[np.zeros((1, 4)), walk.cum[self.kf[1:]]]
+            self.inner = np.concatenate(([0], inner))
+            self.kf = np.concatenate(([-1], self.inner, [anchor]))
+            self.cum_kf = np.concatenate((np.zeros((1, 4)), walk.cum[self.kf[1:]]))
         else:
             # a start known to within START_KEYFRAME of the anchor's spread: a fixed keyframe
             self.inner = inner
-            self.kf = np.r_[0, self.inner, anchor]
+            self.kf = np.concatenate(([0], self.inner, [anchor]))
             self.cum_kf = walk.cum[self.kf]        # S at the keyframes (rows of 4; a copy)
         self.nk = len(self.inner)
         self.ncol = 4 + 2 * self.nk
@@ -530,7 +530,7 @@ class _Frame:
         add = _pose_sums(a, rho / (sig0 * sig0), r, inv, len(poses))
         if len(self.sums) <= poses[-1]:
             size = int(poses[-1]) + 1 + max(16, int(GROWTH * len(self.sums)))
-            self.sums = np.r_[self.sums, np.zeros((size - len(self.sums), 5))]
+            self.sums = np.concatenate((self.sums, np.zeros((size - len(self.sums), 5))))
         old = self.sums[poses]
         new = old + add
         new[:, 4] = np.maximum(old[:, 4], add[:, 4])
@@ -575,7 +575,7 @@ class _Frame:
             b = t.T @ b
             h[4:, 4:] += np.eye(2 * nk)            # the bridge's prior |eta|^2, at eta0
             b[4:] += self.eta0
-            hx = np.linalg.solve(h[4:, 4:], np.c_[h[4:, :4], b[4:]])
+            hx = np.linalg.solve(h[4:, 4:], np.concatenate((h[4:, :4], b[4:, None]), axis=1))
             b = b[:4] - h[:4, 4:] @ hx[:, 4]
             h = h[:4, :4] - h[:4, 4:] @ hx[:, :4]
         return h, b
@@ -599,7 +599,7 @@ class _Frame:
         b[4:] += self.eta0
         c, s = math.cos(self.ua[2]), math.sin(self.ua[2])
         dw = np.asarray(anchor_pose, dtype=float)[:2] - self.ua[:2]
-        dx = np.r_[np.asarray(source, dtype=float) - self.src, c * dw[0] + s * dw[1], -s * dw[0] + c * dw[1]]
+        dx = np.concatenate((np.asarray(source, dtype=float) - self.src, [c * dw[0] + s * dw[1], -s * dw[0] + c * dw[1]]))
         try:
             deta = -np.linalg.solve(h[4:, 4:], h[4:, :4] @ dx + b[4:])
         except np.linalg.LinAlgError:

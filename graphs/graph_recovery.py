@@ -145,7 +145,7 @@ class GraphEstimatorRecovery:
         var = rec.sigma**2 + (self.measured_heading(rec.vehicle, rec.pose_index)[1] if rec.frame == "body" else 0.0)
         joint = self._gate_joint(rec.vehicle, rec.pose_index)
         if joint is not None:
-            h = np.r_[-g, g]
+            h = np.concatenate((-g, g))
             var += float(h @ joint @ h)
         else:
             var += float(g @ self._source_cov @ g)

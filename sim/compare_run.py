@@ -172,13 +172,17 @@ def _nees(err: np.ndarray, cov) -> float:
     if cov is None:
         return math.nan
     c = np.asarray(cov, dtype=float)
-    if c.shape != (2, 2) or not np.all(np.isfinite(c)):
+    if c.shape != (2, 2):
         return math.nan
-    det = c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0]
+    # on Python floats: the same IEEE operations as on numpy's scalars, without their overhead
+    (c00, c01), (c10, c11) = c.tolist()
+    if not (math.isfinite(c00) and math.isfinite(c01) and math.isfinite(c10) and math.isfinite(c11)):
+        return math.nan
+    det = c00 * c11 - c01 * c10
     if not det > 0:
         return math.nan
-    x, y = err
-    return float((c[1, 1] * x * x - 2.0 * c[0, 1] * x * y + c[0, 0] * y * y) / det)
+    x, y = np.asarray(err, dtype=float).tolist()
+    return (c11 * x * x - 2.0 * c01 * x * y + c00 * y * y) / det
 
 
 def graph_bound(est, source, poses: dict) -> float:
