@@ -87,7 +87,8 @@ def test_odometry_factor_refuses_zero_and_nonfinite_steps():
 @pytest.mark.parametrize("trial", range(25))
 def test_jacobians_equal_the_matrix_forms_bit_for_bit(trial):
     """The callbacks' closed-form Jacobians are the matrix expressions they replace, to
-    the bit: ``-R_a``, ``R_b`` from Rot2.matrix() and ``[-g R, 0]`` from numpy arrays."""
+    the bit: ``-R_a``, ``R_b`` from Rot2.matrix() and ``[-g R, 0]`` from numpy arrays; the
+    odometry residual of a step given as Python floats is the array step's."""
     a, b = random_pose(), random_pose()
     d, h = rng.uniform(-1, 1, 2), rng.uniform(-3, 3)
     jac = [None, None]
@@ -98,6 +99,9 @@ def test_jacobians_equal_the_matrix_forms_bit_for_bit(trial):
     assert np.array_equal(jac[0], ha) and np.array_equal(jac[1], hb)
     t_a, t_b = a.translation(), b.translation()
     assert np.array_equal(err[:2], t_b - t_a - d)
+    floats = [None, None]      # the factor's closure passes the step as Python floats: the same bits
+    assert np.array_equal(odometry_error(a, b, tuple(d.tolist()), h, floats), err)
+    assert np.array_equal(floats[0], ha) and np.array_equal(floats[1], hb)
     src, m = rng.uniform(-3, 3, 2), rng.uniform(-math.pi, math.pi)
     azimuth_error(a, src, m, jac)
     dd = src - a.translation()
