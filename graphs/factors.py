@@ -62,8 +62,12 @@ def odometry_error(pose_a: gtsam.Pose2, pose_b: gtsam.Pose2, displacement: np.nd
     if jacobians is not None:
         ra, rb = pose_a.rotation(), pose_b.rotation()
         ca, sa, cb, sb = ra.c(), ra.s(), rb.c(), rb.s()     # R = [[c, -s], [s, c]], Rot2.matrix()'s
-        jacobians[0] = np.array([[-ca, sa, 0.0], [-sa, -ca, 0.0], [0.0, 0.0, 0.0]])
-        jacobians[1] = np.array([[cb, -sb, 0.0], [sb, cb, 0.0], [0.0, 0.0, 1.0]])
+        ha = np.zeros((3, 3))
+        ha[0, 0], ha[0, 1], ha[1, 0], ha[1, 1] = -ca, sa, -sa, -ca
+        hb = np.zeros((3, 3))
+        hb[0, 0], hb[0, 1], hb[1, 0], hb[1, 1], hb[2, 2] = cb, -sb, sb, cb, 1.0
+        jacobians[0] = ha
+        jacobians[1] = hb
     return err
 
 
