@@ -49,7 +49,7 @@ from robustloc.service.daemon import Service
 from robustloc.service.foxglove import FAN_CANDIDATES, FoxgloveView, add_foxglove_arguments, covariance_ellipse, view_from_args
 from robustloc.service.foxglove import subscribe as subscribe_view
 from robustloc.service.journal import check_creatable_dir, make_dir
-from robustloc.sim.plots import map_axes
+from robustloc.sim.plots import map_axes, save_figure
 from robustloc.sim.report import metre_decimals
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
@@ -106,6 +106,8 @@ class DemoResult:
     def table(self) -> str:
         nd = metre_decimals(self.initial_range)
         est = "-" if self.estimate is None else f"({self.estimate[0]:.{nd}f}, {self.estimate[1]:.{nd}f}) m"
+        if self.estimate is not None and not self.observable:
+            est += " (a placeholder: the source is not observable yet)"
         axes = "-" if self.sigma_axes is None else f"{self.sigma_axes[0]:.{nd}f} m x {self.sigma_axes[1]:.{nd}f} m"
         rows = [("estimate", est), ("true source", f"({self.source[0]:.{nd}f}, {self.source[1]:.{nd}f}) m"),
                 ("error", "-" if self.error is None else f"{self.error:.{nd}f} m"),
@@ -277,8 +279,7 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def register(sub: Any) -> None:

@@ -510,6 +510,9 @@ class Service:
         others = "".join(f" (frames of system {', '.join(map(str, vehicles[v]['other_systems']))} come on vehicle "
                          f"{v}'s key: is its SYSID_THISMAV {v}?)" for v in waiting
                          if vehicles.get(v, {}).get("other_systems"))
+        others += "".join(f" (frames of component {', '.join(map(str, vehicles[v]['other_components']))} of system "
+                          f"{v} come, none of them its autopilot's)" for v in waiting
+                          if vehicles.get(v, {}).get("other_components"))
         return (f"waiting for the heartbeat of vehicle{'s' if len(waiting) > 1 else ''} "
                 f"{', '.join(map(str, waiting))} on {', '.join(keys.mavlink_out(p, v) for v in waiting)}{others}; "
                 f"zenoh {self.zenoh_where}; connected to {len(info.peers_zid())} peer(s), "
@@ -683,7 +686,7 @@ class Service:
         """A message of ``vehicle``'s link: its autopilot's heartbeat is noted as heard now,
         before it queues, so a heartbeat waiting behind a burst of bearings still keeps the
         link alive (ServiceCore.tick); then it goes to the worker like every input."""
-        if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == vehicle and autopilot.decode(msg).from_autopilot:
+        if msg.get_type() == "HEARTBEAT" and autopilot.from_autopilot(msg, vehicle):
             self._heard[vehicle] = time.monotonic()
         self._enqueue(("mavlink", vehicle, msg, self.links[vehicle].late))
 

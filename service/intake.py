@@ -2,16 +2,17 @@
 
 Each vehicle's LOCAL_POSITION_NED (its odometry belief, in ``time_boot_ms``) is kept in a
 short history; a bearing stamped ``t`` (s, vehicle clock) is attached to the belief at
-``t``: a new pose (odometry step from the last pose) when the vehicle moved, else the
-last pose. A bearing newer than the newest telemetry is held until telemetry reaches its
-time (Zenoh keys are not ordered against each other); an older one within
-``reorder_window`` s is attached to the pose at its time; older than that it is refused
-with a counted reason. Bearings before a vehicle's first position wait (``early``), and
-those that come while its telemetry is behind its newest sample (a possible reboot) wait
-as ``suspect`` until that resolves. One whose time falls in a gap of the vehicle's
-telemetry (samples lost on the way, the vehicle moved meanwhile) is refused: its pose is
-not known. Accepted bearings are *staged*: journaled and applied by the next
-:meth:`ServiceCore.flush`.
+``t`` (interpolated between the samples around it): a new pose (odometry step from the
+last pose) when the vehicle moved, else the last pose. A bearing newer than the newest
+telemetry is held until telemetry reaches its time (Zenoh keys are not ordered against
+each other); an older one within ``reorder_window`` s is attached to the existing pose nearest its
+time; older than that it is refused with a counted reason. Bearings before a vehicle's
+first position wait (``early``), and those that come while its telemetry is behind its
+newest sample (a possible reboot) wait as ``suspect`` until that resolves. One whose time
+falls in a gap of the vehicle's telemetry (samples lost on the way, or the service's
+restart) is placed across it when the vehicle's ``max_acceleration`` bounds where it was
+within what the bearing tells, else refused: its pose is not known. Accepted bearings are
+*staged*: journaled and applied by the next :meth:`ServiceCore.flush`.
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ import dataclasses
 import math
 
 from robustloc.bridges.messages import Bearing, MessageError
+from robustloc.graphs.criteria import covariance_criteria
 from robustloc.service.recovery import apply_event
-from robustloc.service.vehicles import Link, Mission, Phase, VehicleState, bearing_key
+from robustloc.service.vehicles import Link, Mission, Phase, VehicleState, bearing_key, interpolation_error
 
 FUTURE_TOLERANCE = 5.0  # s a bearing may lead the vehicle's newest telemetry before it is refused
 HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
@@ -235,14 +237,15 @@ class BearingIntake:
         (odometry step if the vehicle moved, then the bearing); :meth:`flush` makes them
         durable in one transaction and only then applies them. ``key``: its
         :func:`bearing_key`, if the caller has it. One whose time falls in a gap of the
-        vehicle's telemetry is refused instead (:meth:`_refuse_in_gap`)."""
-        if self._refuse_in_gap(vs, b):
+        vehicle's telemetry that cannot be bridged is refused instead (:meth:`_refuse_in_gap`),
+        and so is a late one whose pose is too far from where it was taken (:meth:`_late_pose`)."""
+        late = self._late_pose(vs, b)
+        if self._refuse_in_gap(vs, b, late) or self._refuse_late(vs, b, late):
             return
         v = vs.vehicle
         vs.bearings_refused, vs.bearing_refusal = 0, ""
-        if b.time < vs.pose_times[-1] - 1e-9:
-            # late but within the window: the pose at its time
-            k = vs.pose_at(b.time)
+        if late is not None:
+            k = late[0]
         else:
             belief = vs.belief_at(b.time) or vs.belief
             last = vs.belief
@@ -259,37 +262,113 @@ class BearingIntake:
                      and b.time >= vs.arrival_time - 1e-6)
         if completes:
             vs.phase = Phase.COMPLETING
-        floor = self.mission_model.bearing_std if self.config.sigma_floor < 0 else self.config.sigma_floor
         ev = {"vehicle": v, "pose_index": k, "azimuth": b.azimuth, "azimuth_raw": b.azimuth, "frame": b.frame,
-              "sigma": max(b.sigma, floor), "sigma_reported": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
+              "sigma": self._sigma(b), "sigma_reported": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
         self._staged.append(("bearing", v, ev))
         vs.remember(key or bearing_key(b.sensor, b.seq, b.time, b.azimuth), b.azimuth, b.time,
                     self.config.reorder_window)
         vs.last_bearing_time = max(vs.last_bearing_time, b.time)
 
-    def _refuse_in_gap(self, vs: VehicleState, b: Bearing) -> bool:
-        """Refuse ``b`` when its time falls in a gap of the vehicle's telemetry: the sample
-        before it is older than a telemetry period (+ HOLD_LEAD: :func:`_reach`, what a bearing
-        may lead the sample it goes onto by), a later one has come, and the vehicle moved
-        farther than its arrival tolerance in between. The samples of the gap were lost on
-        the way (a stall past Zenoh's lease through a bridge that caches nothing) and never
-        come, so its pose is not known: on the sample before the gap it would sit where the
-        vehicle was, not where it took it. Within the tolerance it is where the service holds
-        it to be at a target (a parked rover's EKF jitter, a sample lost on a radio link): the
-        bearing is placed as usual. Counted (``bearing.in_telemetry_gap``), said on
-        diagnostics and by health."""
-        gap = vs.telemetry_gap(b.time, _reach(vs), self._tolerance())
-        if gap is None:
+    def _late_pose(self, vs: VehicleState, b: Bearing) -> tuple[int, float, float] | None:
+        """For a late bearing (older than the vehicle's newest pose, within the reorder
+        window): the pose it goes onto, the existing one nearest its time (the graph's poses
+        are a chain in time: none is inserted), that pose's time, and its distance (m) from
+        where the vehicle was at the bearing's time (:meth:`VehicleState.belief_at`). None
+        for one at or after the newest pose (a pose of its own, where it was taken)."""
+        if b.time >= vs.pose_times[-1] - 1e-9:
+            return None
+        k, pk = vs.pose_near(b.time)
+        tk = float(vs.pose_times[k])
+        at = vs.belief_at(b.time)
+        if pk is None or at is None:   # a pose older than any kept: nothing tells how far
+            return k, tk, 0.0
+        return k, tk, math.hypot(pk[0] - at[0], pk[1] - at[1])
+
+    def _refuse_late(self, vs: VehicleState, b: Bearing, late: tuple[int, float, float] | None) -> bool:
+        """Refuse a late bearing (:meth:`_late_pose`) whose pose is farther from where the
+        vehicle was at its time than the bearing can tell (:meth:`_pose_slack`): a second
+        sensor's bearing 0.1 s older than the newest pose went onto the pose before it, which
+        may be any age (the previous bearing's). Counted (``bearing.late_off_pose``)."""
+        if late is None or late[2] <= self._tolerance():
             return False
-        (t0, x0, y0), (t1, x1, y1) = gap
+        k, tk, back = late
+        slack = self._pose_slack(b, vs.belief_at(b.time))
+        if back <= slack:
+            return False
+        self.counters["bearing.late_off_pose"] += 1
+        self._refuse_bearing(b.vehicle,
+            f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s came late (its newest "
+            f"pose is at {_seconds(float(vs.pose_times[-1]))} s): the pose nearest its time, at {_seconds(tk)} s, "
+            f"is {back:.3g} m from where it was, more than the {slack:.3g} m its bearing tells: refused")
+        return True
+
+    def _refuse_in_gap(self, vs: VehicleState, b: Bearing, late: tuple[int, float, float] | None = None) -> bool:
+        """Refuse ``b`` when its time falls in a gap of the vehicle's telemetry that its pose
+        cannot be bridged across. A gap: the sample before it is older than a telemetry period
+        (+ HOLD_LEAD: :func:`_reach`, what a bearing may lead the sample it goes onto by) and a
+        later one has come: the samples between were lost on the way (a radio link's losses, a
+        stall past Zenoh's lease through a bridge that caches nothing, the service's own
+        restart: :attr:`VehicleState.anchors`) and never come. The bearing goes onto the
+        position interpolated between the two (:meth:`VehicleState.belief_at`), which is
+        within :func:`interpolation_error` of where the vehicle was, given ``max_acceleration``;
+        it is refused when that bound exceeds what the bearing can tell (:meth:`_pose_slack`).
+        One that comes late goes onto an existing pose instead (:meth:`_late_pose`): the
+        distance from there to the interpolated position is added to the bound.
+        A vehicle that moved no farther than its arrival tolerance across the gap is where the
+        service holds it to be at a target (a parked rover's EKF jitter): placed as usual.
+        Counted (``bearing.in_telemetry_gap``; a bridged one ``bearing.gap_bridged``), said on
+        diagnostics and by health."""
+        before, after = vs.samples_around(b.time)
+        if before is None or after is None:   # newer than every sample, or older than all: no gap
+            return False
+        since, until = b.time - before[0], after[0] - b.time
+        if not any(before is a for a in vs.anchors) and since <= _reach(vs):
+            return False   # the vehicle's own cadence: no sample lost (an anchor is no sample of it)
+        (t0, x0, y0), (t1, x1, y1) = before, after
+        moved = math.hypot(x1 - x0, y1 - y0)
+        if moved <= self._tolerance():
+            return False   # it stood still over the gap: where it was is where it is
+        error = interpolation_error(self.config.max_acceleration, since, until)
+        at = vs.belief_at(b.time)
+        # late: it goes onto an existing pose, not onto the interpolated position: off by as
+        # much more as that pose is from it
+        _k, tk, back = late if late is not None else (None, None, 0.0)
+        slack = self._pose_slack(b, at)
+        if error + back <= slack:
+            self.counters["bearing.gap_bridged"] += 1
+            return False
         self.counters["bearing.in_telemetry_gap"] += 1
         vs.gap_bearings += 1
         vs.gap_wall = self.clock()
+        off = ("no max_acceleration is set" if math.isinf(error) else
+               f"between them it may be {error:.3g} m off (max_acceleration {self.config.max_acceleration:g} m/s²)")
+        if tk is not None:
+            off += f", and the pose at {_seconds(tk)} s it would go onto (it came late) is {back:.3g} m from there"
         self._refuse_bearing(b.vehicle,
             f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s falls in a "
             f"{_seconds(t1 - t0, 1)} s gap of its telemetry ({_seconds(t0)} s to {_seconds(t1)} s, "
-            f"{math.hypot(x1 - x0, y1 - y0):.3g} m apart): its pose is not known, refused")
+            f"{moved:.3g} m apart; {off}, more than the {slack:.3g} m its bearing tells): its pose is not "
+            "known, refused")
         return True
+
+    def _pose_slack(self, b: Bearing, at: tuple[float, float]) -> float:
+        """m a bearing's pose may be off and the bearing tell no difference: the arrival
+        tolerance (where the service holds a vehicle to be at a target), or its sigma times
+        the least range the current estimate allows from ``at`` (source estimate less 2 sigma
+        of it): off by that across the line of sight, its azimuth moves by its own sigma."""
+        slack = self._tolerance()
+        snap = self.snapshot
+        cov = None if snap is None or snap.source is None else snap.known_cov
+        if cov is not None:
+            spread = 2.0 * float(covariance_criteria(cov)["e"])
+            least = math.hypot(snap.source[0] - at[0], snap.source[1] - at[1]) - spread
+            slack = max(slack, self._sigma(b) * least)
+        return slack
+
+    def _sigma(self, b: Bearing) -> float:
+        """rad: the std a bearing is used with: its own, or the floor if larger."""
+        floor = self.mission_model.bearing_std if self.config.sigma_floor < 0 else self.config.sigma_floor
+        return max(b.sigma, floor)
 
     def _register(self, vs: VehicleState, t: float, x: float, y: float) -> None:
         ev = {"vehicle": vs.vehicle, "start": [x, y, vs.yaw], "time": t}

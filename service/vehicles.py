@@ -53,6 +53,7 @@ import enum
 import logging
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -184,6 +185,18 @@ def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
     return (sensor, seq, time) if seq else (sensor, 0, time, azimuth)
 
 
+def interpolation_error(max_acceleration: float, since: float, until: float) -> float:
+    """m: the farthest a vehicle whose acceleration (speeding up, braking or turning) never
+    exceeds ``max_acceleration`` m/s² can be from the point interpolated linearly between
+    two of its known positions, ``since`` s after the first and ``until`` s before the
+    second: ``a * since * until / 2`` (linear interpolation's error, |p(t) - L(t)| <=
+    (t - t0)(t1 - t)/2 * max|p''|; a T²/8 in the middle of a gap of T s), whatever its
+    speed. Infinite when no bound is set (``max_acceleration`` 0)."""
+    if max_acceleration <= 0:
+        return math.inf
+    return 0.5 * max_acceleration * max(since, 0.0) * max(until, 0.0)
+
+
 @dataclass
 class VehicleState:
     vehicle: int
@@ -201,6 +214,11 @@ class VehicleState:
     configure_commands: int = 0
     status_text: str = ""   # the autopilot's latest STATUSTEXT (at most 50 characters)
     telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
+    #: (t s, x, y) where the vehicle was before its first live telemetry sample, just after a
+    #: restart of ours, oldest first: its newest journaled pose and planning sample; () not restarted
+    anchors: tuple = ()
+    #: (the newest telemetry sample it was computed at, telemetry_period()): a cache
+    _period: tuple = (None, 0.0)
     yaw: float = 0.0
     attitude_seen: bool = False   # an ATTITUDE with a valid yaw has come (the start pose waits for it)
     first_position: tuple[float, float, float] | None = None   # (t, x, y) of the first position: the start pose
@@ -290,19 +308,36 @@ class VehicleState:
     suspect: list = field(default_factory=list)   # (Bearing, Unix stamp) that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
+    #: components on its system id that are not its autopilot (VehicleControl._other_component)
+    other_components: set = field(default_factory=set)
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
+    #: (x, y) believed at each of its newest HOT_ROWS poses, oldest first (the journal's
+    #: odometry events hold every one): where a late bearing goes (:meth:`pose_near`)
+    pose_beliefs: deque = field(default_factory=lambda: deque(maxlen=HOT_ROWS))
 
     def start_poses(self, t: float, belief, store=None) -> None:
         """The first pose: at vehicle time ``t`` s, believed at ``belief`` (x, y); ``store``:
         where the older pose times go (:class:`Rows`)."""
         self.pose_times, self.belief = Rows(np.array(float(t)), store), (float(belief[0]), float(belief[1]))
         self.first_pose_time = float(t)
+        self.pose_beliefs.clear()
+        self.pose_beliefs.append(self.belief)
 
     def add_pose(self, t: float, belief) -> None:
         """A new pose (an odometry step) at vehicle time ``t`` s, believed at ``belief``."""
         self.pose_times.append(float(t))
         self.belief = (float(belief[0]), float(belief[1]))
+        self.pose_beliefs.append(self.belief)
+
+    def pose_near(self, t: float) -> tuple[int, tuple[float, float] | None]:
+        """The pose nearest vehicle time ``t`` (the one at or before it, :meth:`pose_at`, or the
+        next) and its believed (x, y) (None for one older than the newest HOT_ROWS)."""
+        k = self.pose_at(t)
+        if k + 1 < len(self.pose_times) and self.pose_times[k + 1] - t < t - self.pose_times[k]:
+            k += 1
+        old = len(self.pose_times) - len(self.pose_beliefs)
+        return k, (self.pose_beliefs[k - old] if k >= old else None)
 
     def pose_at(self, t: float) -> int:
         """Index of the newest pose at or before vehicle time ``t`` (1 ns; 0 before the first).
@@ -375,13 +410,18 @@ class VehicleState:
 
     def telemetry_period(self) -> float:
         """s (vehicle clock) between its telemetry samples: the median of the last 8
-        intervals; 0 with fewer than two samples."""
+        intervals; 0 with fewer than two samples. Computed once per newest sample."""
         n = len(self.telemetry)
         if n < 2:
             return 0.0
+        newest = self.telemetry[-1]
+        if self._period[0] is newest:   # the cache keeps the sample alive: no other can be it
+            return self._period[1]
         times = [self.telemetry[i][0] for i in range(max(0, n - 9), n)]
         gaps = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
-        return gaps[len(gaps) // 2] if gaps else 0.0
+        period = gaps[len(gaps) // 2] if gaps else 0.0
+        self._period = (newest, period)
+        return period
 
     @property
     def telemetry_time(self) -> float:
@@ -396,46 +436,51 @@ class VehicleState:
     def samples_around(self, t: float) -> tuple[tuple | None, tuple | None]:
         """The telemetry samples (t s, x, y) around vehicle time ``t``: the newest at or before
         it and the one after that (None where there is none), scanned from the newest end
-        (bearings are nearly always recent, so O(1))."""
+        (bearings are nearly always recent, so O(1)). Before the first live sample after a
+        restart, the :attr:`anchors` older than it are samples too."""
         after = None
         for s in reversed(self.telemetry):
             if s[0] <= t + 1e-9:
                 return s, after
             after = s
+        for a in reversed(self.anchors):
+            if after is not None and a[0] >= after[0]:
+                continue   # not older than the live telemetry: the vehicle's own samples say more
+            if a[0] <= t + 1e-9:
+                return a, after
+            after = a
         return None, after
 
+    @property
+    def anchor(self) -> tuple[float, float, float] | None:
+        """The newest of the :attr:`anchors` (None: not restarted)."""
+        return self.anchors[-1] if self.anchors else None
+
     def belief_at(self, t: float) -> tuple[float, float] | None:
-        """Believed (x, y) at vehicle time t: the newest telemetry sample at or before t (the
-        oldest one kept for a time before them all)."""
+        """Believed (x, y) at vehicle time t: between two samples (:meth:`samples_around`)
+        interpolated linearly in the vehicle's clock; the newest sample for a time after
+        them all, the oldest one kept for a time before them all; None without telemetry."""
         if not self.telemetry:
             return None
         before, after = self.samples_around(t)
-        s = before or after
-        return (s[1], s[2])
+        if before is None or after is None:
+            s = before or after
+            return (s[1], s[2])
+        w = min(max((t - before[0]) / (after[0] - before[0]), 0.0), 1.0)
+        return (before[1] + w * (after[1] - before[1]), before[2] + w * (after[2] - before[2]))
 
-    def telemetry_gap(self, t: float, reach: float, still: float) -> tuple[tuple, tuple] | None:
-        """The samples (t s, x, y) around vehicle time ``t`` when it falls in a gap of the
-        vehicle's telemetry: the newest sample at or before it is more than ``reach`` s older,
-        a later one has come (the samples between were lost on the way: they never come
-        later, telemetry is taken in order), and the vehicle moved more than ``still`` m
-        between the two, so its position at ``t`` is not known. None otherwise."""
-        before, after = self.samples_around(t)
-        if before is None or after is None or t - before[0] <= reach:
-            return None
-        if math.hypot(after[1] - before[1], after[2] - before[2]) <= still:
-            return None   # it stood still over the gap: where it was is where it is
-        return before, after
-
-    def to_dict(self, now: float) -> dict[str, Any]:
+    def to_dict(self, now: float, heard: float | None) -> dict[str, Any]:
+        """Its ``service/state`` entry at clock s ``now``; ``heard``: when its autopilot's
+        heartbeat last arrived (:meth:`VehicleControl.heard_at`)."""
         return {
             "link": self.link, "phase": self.phase, "control": self.control, "control_reason": self.control_reason,
             "mode": self.mode, "armed": self.armed,
-            "heartbeat_age": None if self.hb_wall is None else round(now - self.hb_wall, 3),
+            "heartbeat_age": None if heard is None else round(now - heard, 3),
             "steps": self.steps, "target": self.target, "heading": self.heading,
             "position": list(self.telemetry[-1][1:]) if self.telemetry else None,
             "poses": len(self.pose_times) if self.pose_times is not None else 0,
             "origin": None if self.origin is None else list(self.origin),
-            "other_systems": sorted(self.other_systems),
+            "other_systems": sorted(self.other_systems), "other_components": sorted(self.other_components),
             "configure_commands": self.configure_commands, "moves_without_bearing": self.blind_moves,
             "status_text": self.status_text,
         }
@@ -445,6 +490,13 @@ class VehicleState:
 class VehicleControl:
     """The link and mission controller (mixed into ServiceCore; uses its vehicles,
     journal, estimator, outputs and encoder)."""
+
+    def heard_at(self, vs: VehicleState) -> float | None:
+        """Clock s the vehicle's autopilot's heartbeat last arrived: the transport's stamp
+        (:attr:`ServiceCore.heard`, made before the heartbeat queues, whatever the backlog),
+        or when the worker took it where nothing stamps it (a core driven directly); None
+        before the worker has taken one. The link's liveness and ``heartbeat_age`` alike."""
+        return None if vs.hb_wall is None else self.heard.get(vs.vehicle, vs.hb_wall)
 
     def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False) -> None:
         """A parsed MAVLink message from ``vehicle``'s link: counted by type, then its
@@ -458,15 +510,17 @@ class VehicleControl:
         if vs is None:
             self.counters["mavlink.unknown_vehicle"] += 1
             return
-        if msg.get_srcSystem() == vehicle:
-            vs.catching_up = late
-            if late:
-                self.counters["mavlink.late"] += 1
         if msg.get_srcSystem() != vehicle:
             self.counters["mavlink.wrong_system"] += 1
             if len(vs.other_systems) < MAX_OTHER_SYSTEMS:   # shown while the service waits for it
                 vs.other_systems.add(msg.get_srcSystem())
             return
+        if not autopilot.from_autopilot(msg, vehicle):
+            self._other_component(vs, msg)
+            return
+        vs.catching_up = late
+        if late:
+            self.counters["mavlink.late"] += 1
         self.counters[f"mavlink.{msg.get_type()}"] += 1
         tm = autopilot.decode(msg)
         if isinstance(tm, Heartbeat):
@@ -474,11 +528,9 @@ class VehicleControl:
         elif isinstance(tm, LocalPosition):
             self._on_position(vs, tm, now)
         elif isinstance(tm, Attitude):
-            if vs.link != Link.REBOOTED and tm.time < vs.newest_time - ATTITUDE_CLOCK_BACK and \
-                    msg.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1:
+            if vs.link != Link.REBOOTED and tm.time < vs.newest_time - ATTITUDE_CLOCK_BACK:
                 # its clock far behind its position's: ArduPilot sends ATTITUDE from its boot, but
                 # LOCAL_POSITION_NED only once its EKF has an origin, so a reboot shows here first
-                # (the autopilot's own: a gimbal or companion on its system id has a clock of its own)
                 self.counters["mavlink.attitude_clock_back"] += 1
                 self._clock_back(vs, tm.time, now)
             if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:
@@ -531,6 +583,28 @@ class VehicleControl:
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
             vs.status_text = tm.text   # e.g. ArduPilot's "PreArm: ..." while it refuses to arm
+
+    def _other_component(self, vs: VehicleState, msg: Any) -> None:
+        """A message on the vehicle's system id that is not its autopilot's
+        (:func:`autopilot.from_autopilot`: a companion computer, a gimbal, a camera, a ground
+        station or a second autopilot on another component, each with a clock, a position
+        and a mode of its own; or a heartbeat of the autopilot's component that says it is no
+        autopilot): nothing of the vehicle's state is taken from it. Counted
+        (``mavlink.other_component``); the first of each component is refused with its
+        reason on diagnostics, and the component shown in ``service/state``
+        (``other_components``)."""
+        self.counters["mavlink.other_component"] += 1
+        comp = msg.get_srcComponent()
+        if comp in vs.other_components or len(vs.other_components) >= MAX_OTHER_SYSTEMS:
+            return
+        vs.other_components.add(comp)
+        if comp == autopilot.AUTOPILOT_COMPONENT:
+            why = (f"a HEARTBEAT of component {comp} that is no autopilot's (type {msg.type}, autopilot "
+                   f"{msg.autopilot}): not taken as the vehicle's")
+        else:
+            why = (f"{msg.get_type()} of component {comp}, not its autopilot's ({autopilot.AUTOPILOT_COMPONENT}): "
+                   "that component's messages are not taken as the vehicle's state")
+        self.reject("mavlink", f"vehicle {vs.vehicle}: {why}")
 
     def handle_other_station(self, vehicle: int, msg: Any) -> None:
         """A message another node (not the service) sent to ``vehicle`` on its command key:
@@ -661,8 +735,6 @@ class VehicleControl:
                                                        RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)))
 
     def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float) -> None:
-        if not hb.from_autopilot:
-            return
         vehicle = vs.vehicle
         arrived = self.heard.get(vehicle)
         if vs.link == Link.LOST and arrived is not None and vs.lost_heard is not None and arrived <= vs.lost_heard:
@@ -1034,28 +1106,25 @@ class VehicleControl:
             return
         self._check_completion()
 
-    def _done_over_budget(self) -> str | None:
-        """After ``max_steps`` was lowered: each vehicle that has done that many steps or
-        more is done at once, with no further step (the one it may be driving to is left
-        unfinished). Returns the mission's completion reason when that leaves no vehicle to
-        drive, else None."""
-        n = self.config.max_steps
+    def _over_budget(self, n: int) -> tuple[list[VehicleState], str | None]:
+        """If ``max_steps`` were lowered to ``n``: the vehicles that have done that many steps
+        or more, done at once with no further step (the one each may be driving to is left
+        unfinished), and the mission's completion reason when that leaves no vehicle to
+        drive, else None. Changes nothing: the change is journaled first."""
         if not n or self.mission not in (Mission.RUNNING, Mission.PAUSED, Mission.STOPPED):
-            return None
+            return [], None
         # a step whose bearing is staged is done: the coming update counts it
         staged = self._staged_steps()
         steps = {vs.vehicle: vs.steps + (vs.vehicle in staged) for vs in self.vehicles.values()}
         over = [vs for vs in self.vehicles.values() if steps[vs.vehicle] >= n and vs.phase != Phase.OUT]
-        for vs in over:
-            vs.phase = Phase.DONE
-        phases = [o.phase for o in self.vehicles.values()]
-        if not over or not all(p in (Phase.DONE, Phase.OUT) for p in phases):
-            return None
+        left = [o for o in self.vehicles.values() if o not in over and o.phase not in (Phase.DONE, Phase.OUT)]
+        if not over or left:
+            return over, None
         done = ", ".join(f"vehicle {vs.vehicle}: {steps[vs.vehicle]}" for vs in over)
         out = [o.vehicle for o in self.vehicles.values() if o.phase == Phase.OUT]
         below = any(steps[vs.vehicle] > n for vs in over)
-        return (f"step budget lowered to {n} steps per vehicle, {'below' if below else 'at'} the steps done ({done})"
-                + (f" (vehicles {out} rebooted and left)" if out else ""))
+        return over, (f"step budget lowered to {n} steps per vehicle, {'below' if below else 'at'} the steps done "
+                      f"({done})" + (f" (vehicles {out} rebooted and left)" if out else ""))
 
     def _staged_steps(self) -> set[int]:
         """The vehicles whose step's completing bearing is staged (the coming update counts the step)."""
@@ -1095,14 +1164,18 @@ class VehicleControl:
             self._set_mission(Mission.COMPLETED, f"step budget met: {self.config.max_steps} steps per vehicle"
                               + (f" (vehicles {out} rebooted and left)" if out else ""))
 
-    def _set_mission(self, state: Mission, reason: str, also: list | None = None) -> None:
+    def _set_mission(self, state: Mission, reason: str, also: list | None = None,
+                     then: Callable[[], None] | None = None) -> None:
         """Enter ``state`` because of ``reason``, journaled first (with the events ``also``,
-        (kind, vehicle, payload), in the same transaction)."""
+        (kind, vehicle, payload), in the same transaction; ``then``: the changes they record,
+        made once it is durable, before the mission's)."""
         ending = state in (Mission.COMPLETED, Mission.STOPPED) and self.mission in (Mission.RUNNING, Mission.PAUSED)
         event = {"state": state, "reason": reason}
         if ending:
             event["on_complete"] = self.config.on_complete
         self.journal.append_many(list(also or []) + [("mission", None, event)])
+        if then is not None:
+            then()
         self.mission, self.mission_reason = state, reason
         log.info("mission %s: %s", state, reason)
         if ending:

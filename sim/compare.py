@@ -51,6 +51,7 @@ from robustloc.sim.oracle import ORACLES
 from robustloc.sim.plots import FIGURE_NAMES, write_figures
 from robustloc.sim.report import REFERENCE, arrays, markdown, seeds_markdown, summarise
 from robustloc.sim.scenarios import PRESETS, RUNNABLE_CASES, Scenario, load_scenario
+from robustloc.sim.stats import MIN_CI_RUNS
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
 log = logging.getLogger(__name__)
@@ -431,10 +432,23 @@ def compare_seeds(scenario: str | Scenario = "paper-2016", *, seeds: tuple[int, 
 
 
 def _seed_list(text: str) -> tuple[int, ...]:
+    """--seeds' seeds: comma-separated integers or inclusive ranges, "0,3" or "0-3" or "0-2,7"."""
+    seeds: list[int] = []
     try:
-        return tuple(int(t) for t in text.split(",") if t.strip())
+        for t in (t.strip() for t in text.split(",")):
+            if not t:
+                continue
+            first, dash, last = t.partition("-")
+            if not dash or not first.strip():          # "5", or "-5" (a negative seed: refused below)
+                seeds.append(int(t))
+                continue
+            a, b = int(first), int(last)
+            if b < a:
+                raise ConfigError(f"--seeds range {t!r} is empty: write the smaller seed first")
+            seeds += range(a, b + 1)
     except ValueError:
-        raise ConfigError(f"--seeds must be comma-separated integers, got {text!r}") from None
+        raise ConfigError(f"--seeds must be comma-separated integers or ranges (0,1,2 or 0-2), got {text!r}") from None
+    return tuple(seeds)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -470,7 +484,8 @@ def register(subparsers) -> None:
                         "--candidates, --baseline, --no-guard fill the keys the file leaves out (one the file "
                         "sets otherwise is an error); not with --scenario or --seeds")
     p.add_argument("--seeds", default=None,
-                   help="comma-separated seeds: one comparison per seed in OUT/seed-N and OUT/seeds.md side by side")
+                   help="comma-separated seeds or ranges (0,1,2 or 0-2): one comparison per seed in OUT/seed-N and "
+                        "OUT/seeds.md side by side")
     p.add_argument("--candidates", type=int, default=None,
                    help=f"candidate headings per plan (default {DEFAULT_CANDIDATES}; at least 3, the planner's "
                         "minimum)")
@@ -547,11 +562,12 @@ def _run(args) -> int:
         print(f"wrote {result.csv_path.parent} in {result.wall_seconds:.1f} s")
         c = result.summary["claims"].get("best_30_percent_lower")
         if c and c.get("best"):
-            ci = ", ".join("–" if v is None else f"{v:.3f}" for v in c["median_ratio_ci"])
+            ci = (f"no 95 % CI with fewer than {MIN_CI_RUNS} runs" if result.summary["runs"] < MIN_CI_RUNS else
+                  "95 % CI " + ", ".join("–" if v is None else f"{v:.3f}" for v in c["median_ratio_ci"]))
             why = (f" ({', '.join(c['passing'])})" if c.get("passing") and c["result"] == "holds" else
                    f" ({c['why']})" if c.get("why") else "")
             print(f"best uncertainty-aware rule: {c['best']}, paired median error ratio to {REFERENCE} "
-                  f"{c['median_ratio']:.3f} [95 % CI {ci}], {c['divergent_runs']} divergent; "
+                  f"{c['median_ratio']:.3f} [{ci}], {c['divergent_runs']} divergent; "
                   f"any rule at least 30 % lower (CI upper end <= 0.70, p (Holm) < 0.05, no divergent run): "
                   f"{c['result']}{why}")
     return 0

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from robustloc.sim.report import runs_text
-from robustloc.sim.stats import worst_case_percentile
+from robustloc.sim.stats import MIN_CI_RUNS, worst_case_percentile
 from robustloc.sim.strategies import family
 
 _FAMILY_COLOURS = {"identification": "Blues", "uncertainty": "Oranges", "posterior": "Greens",
@@ -120,6 +120,11 @@ def _title(config) -> str:
             f"seed {config.seed}{'' if config.guard else ', trap guard off'}")
 
 
+def _no_ci(config) -> str:
+    """A paired figure's note when its runs are too few for a CI (stats.bootstrap_ci), else ""."""
+    return f" (none: {runs_text(config.runs)}, fewer than {MIN_CI_RUNS})" if config.runs < MIN_CI_RUNS else ""
+
+
 def _finite_or_nan(a):
     return np.where(np.isfinite(a), a, np.nan)
 
@@ -132,6 +137,7 @@ def trajectories_figure(config, data, summary, command=None):
     """Paper Fig. 1a: each strategy's paths in a map view (every vehicle's, for a fleet); the
     source and the starts in every panel."""
     plt = _pyplot()
+    from matplotlib.collections import LineCollection
     scn = config.scenario
     src_e, src_n = map_xy(scn.source_array)
     st_e, st_n = map_xy(scn.starts)            # (vehicles,) each
@@ -146,6 +152,7 @@ def trajectories_figure(config, data, summary, command=None):
     xlim, ylim = map_limits(east, north, [(src_e, src_n)] + list(zip(st_e, st_n)))
     col = colours(strategies)
     alpha = max(0.03, min(0.3, 6.0 / config.runs))
+    legend_ax = axes.flat[0]
     for ax, s in zip(axes.flat, strategies):
         d = data[s]
         c, _ls = col[s]
@@ -154,8 +161,13 @@ def trajectories_figure(config, data, summary, command=None):
         for v in range(scn.n_vehicles):
             pe = np.column_stack([np.full(config.runs, st_e[v]), d["robot_y"][:, :, v]])
             pn = np.column_stack([np.full(config.runs, st_n[v]), d["robot_x"][:, :, v]])
-            for i in range(config.runs):
-                ax.plot(pe[i], pn[i], color=c, lw=0.6, alpha=alpha)
+            if ax is legend_ax:     # loc="best" keeps the legend off Line2D data, not off a collection
+                for i in range(config.runs):
+                    ax.plot(pe[i], pn[i], color=c, lw=0.6, alpha=alpha)
+            else:                   # one collection a panel, drawn as the lines would be
+                ax.add_collection(LineCollection(np.stack([pe, pn], axis=-1), colors=[c], linewidths=0.6,
+                                                 alpha=alpha, capstyle="projecting", joinstyle="round"),
+                                  autolim=False)
             ax.plot(pe[rep], pn[rep], color="black", lw=1.6, label="median-error run" if v == 0 else None)
         ax.plot(src_e, src_n, marker="*", ms=13, color="crimson", ls="none", label="source x*", zorder=5)
         ax.plot(st_e, st_n, marker="o", ms=6, color="black", mfc="white", ls="none",
@@ -174,7 +186,7 @@ def trajectories_figure(config, data, summary, command=None):
         map_axes(ax, ylabel=False)
     for ax in axes[:, 0]:
         map_axes(ax, xlabel=False)
-    axes.flat[0].legend(fontsize=7, loc="best")
+    legend_ax.legend(fontsize=7, loc="best")
     fig.suptitle(f"Robot paths, map view (paper Fig. 1a) — {_title(config)}", fontsize=11)
     fig.tight_layout(rect=(0, 0.035, 1, 0.975))
     stamp(fig, command)
@@ -259,7 +271,9 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
     plt, baseline, per, names, cps, fig, ax = _paired_axes(config, summary)
     markers = ("o", "s", "D")
     offsets = np.linspace(-0.25, 0.25, len(cps))
-    ends = [v for s in names for cp in cps for v in per[s]["paired"][cp]["median_ratio_ci"] if v is not None and v > 0]
+    ends = [v for s in names for cp in cps
+            for v in (*per[s]["paired"][cp]["median_ratio_ci"], per[s]["paired"][cp]["median_ratio"])
+            if v is not None and v > 0]
     # the axis spans the intervals, at most 0.2..3 x: a rule far off (random) is drawn at the edge
     lo_lim = max(min(ends + [0.8]) / 1.1, 0.2)
     hi_lim = min(max(ends + [1.25]) * 1.1, 3.0)
@@ -268,12 +282,13 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
             p = per[s]["paired"][cp]
             lo, hi = p["median_ratio_ci"]
             m = p["median_ratio"]
-            if m is None or lo is None or hi is None:
+            if m is None or not m > 0:
                 continue
             sig = p["verdict"] != "not significant"
             c = f"C{j}"
             y = i + offsets[j]
-            ax.plot(np.clip([lo, hi], lo_lim, hi_lim), [y, y], color=c, lw=1.4)
+            if lo is not None and hi is not None:       # none with fewer runs than a 95 % CI needs
+                ax.plot(np.clip([lo, hi], lo_lim, hi_lim), [y, y], color=c, lw=1.4)
             ax.plot(np.clip(m, lo_lim, hi_lim), y, marker=markers[j % 3], color=c, mfc=c if sig else "white", ms=6,
                     ls="none", label=f"step {cp}" if i == 0 else None)
             if not lo_lim <= m <= hi_lim:
@@ -293,7 +308,8 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
     ax.grid(axis="x", which="both", alpha=0.3)
     if names:                   # no paired strategy: no legend (the axes say why)
         ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
-    ax.set_title(f"Per-run error ratio to {baseline}: median and 95 % paired bootstrap CI\nfilled = significant "
+    ax.set_title(f"Per-run error ratio to {baseline}: median and 95 % paired bootstrap CI{_no_ci(config)}\n"
+                 f"filled = significant "
                  f"(CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
@@ -312,11 +328,12 @@ def _difference_figure(config, summary, command=None):
             p = per[s]["paired"][cp]
             lo, hi = p["median_difference_ci"]
             m = p["median_difference"]
-            if m is None or lo is None or hi is None:
+            if m is None:
                 continue
             c = f"C{j}"
             y = i + offsets[j]
-            ax.plot([lo, hi], [y, y], color=c, lw=1.4)
+            if lo is not None and hi is not None:
+                ax.plot([lo, hi], [y, y], color=c, lw=1.4)
             ax.plot(m, y, marker=("o", "s", "D")[j % 3], color=c, mfc=c if p["verdict"] != "not significant" else "white",
                     ms=6, ls="none", label=f"step {cp}" if i == 0 else None)
     ax.axvline(0.0, color="black", lw=0.9)
@@ -328,7 +345,8 @@ def _difference_figure(config, summary, command=None):
     ax.grid(axis="x", which="both", alpha=0.3)
     if names:                   # no paired strategy: no legend (the axes say why)
         ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
-    ax.set_title(f"Per-run error difference to {baseline}, m: median and 95 % paired bootstrap CI\nfilled = significant "
+    ax.set_title(f"Per-run error difference to {baseline}, m: median and 95 % paired bootstrap CI{_no_ci(config)}\n"
+                 f"filled = significant "
                  f"(ratio CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
@@ -344,17 +362,20 @@ def crlb_figure(config, data, summary, command=None):
     steps = np.arange(1, config.steps + 1)
     col = colours(config.strategies)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 5.4))
+    drawn = {a1: False, a2: False}
     for s in config.strategies:
         crlb = data[s]["crlb"]
         err = data[s]["error"]
         c, ls = col[s]
         med = worst_case_percentile(crlb, 50, axis=0)
         a1.plot(steps, _finite_or_nan(med), color=c, ls=ls, lw=1.6, label=s)
+        drawn[a1] |= bool(np.isfinite(med).any())
         ok = np.isfinite(crlb) & np.isfinite(err) & (data[s]["observable"] == 1)    # as summary.json's crlb_ratio
         with np.errstate(invalid="ignore", divide="ignore"):
             rmse = np.sqrt(np.sum(np.where(ok, err, 0.0) ** 2, axis=0) / ok.sum(axis=0))
             bound = np.sqrt(np.sum(np.where(ok, crlb, 0.0) ** 2, axis=0) / ok.sum(axis=0))
             a2.plot(steps, rmse / bound, color=c, ls=ls, lw=1.6, label=s)
+            drawn[a2] |= bool(np.isfinite(rmse / bound).any())
     a1.set_yscale("log")
     a1.set_xlabel("step k")
     a1.set_ylabel("√tr(CRLB) of the driven path, m")
@@ -366,8 +387,12 @@ def crlb_figure(config, data, summary, command=None):
     a2.set_title("Efficiency of the estimate" if summary.get("crlb_kind") == "bound" else
                  f"Against a Gaussian-equivalent CRLB ({summary.get('bearing_noise', 'non-Gaussian')} bearings): "
                  "not a bound", fontsize=10)
-    for a in (a1, a2):
+    for a, why in ((a1, "no finite bound at any step:\nno run's path could yet localise the source"),
+                   (a2, "no run observable at any step\nwith a finite bound")):
         a.grid(which="both", alpha=0.3)
+        if not drawn[a]:        # empty axes would show nothing, over a made-up step range
+            a.set_xlim(1, max(config.steps, 2))
+            a.text(0.5, 0.5, why, ha="center", va="center", fontsize=9, transform=a.transAxes)
     a1.legend(fontsize=7, ncol=2)
     fig.suptitle(_title(config), fontsize=11)
     fig.tight_layout(rect=(0, 0.02, 1, 1))
@@ -418,7 +443,13 @@ def grid_figure(result: dict, command: str | None = None):
 
 def save_figure(fig, path: Path) -> Path:
     """Save ``fig`` as a PNG at ``path`` and close it."""
+    from matplotlib.layout_engine import PlaceHolderLayoutEngine
+
     plt = _pyplot()
+    # the layout is done (tight_layout); the placeholder engine it leaves would make
+    # savefig draw the whole figure once more, for nothing, before drawing it
+    if isinstance(fig.get_layout_engine(), PlaceHolderLayoutEngine):
+        fig.set_layout_engine(None)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)

@@ -59,8 +59,9 @@ def test_summary_json_has_the_documented_keys(small_run):
             assert key in entry, (name, key)
         assert list(entry["median_error"]) == cps
         assert 0 <= entry["divergent_runs"] <= 3
-        lo, hi = entry["median_error_ci"][cps[-1]]
-        assert lo <= entry["median_error"][cps[-1]] <= hi
+        # three runs: too few for a 95 % interval of anything (stats.bootstrap_ci), so none
+        assert entry["median_error_ci"][cps[-1]] == [None, None] and entry["final_distance_ci"] == [None, None]
+        assert all(v["ci"] is None for v in entry["steps_to_accuracy"].values())
     assert summary["wall_seconds"] > 0
     assert "best_30_percent_lower" in summary["claims"]
     assert summary["plan_kernel"] is True   # installed by pip: the compiled planner ran
@@ -305,6 +306,113 @@ def test_every_map_panel_shows_the_source_and_the_start_east_right_north_up():
         plt.close(fig)
 
 
+def test_every_run_is_drawn_in_every_panel_and_a_collection_renders_as_its_lines(tmp_path):
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    from robustloc.sim.compare import CompareConfig, run_all
+    from robustloc.sim.plots import save_figure, trajectories_figure
+    from robustloc.sim.report import arrays, summarise
+
+    scn = load_scenario("paper-2016")
+    config = CompareConfig(scenario=scn, strategies=("identification-d", "straight", "random"), runs=3, steps=6)
+    results = run_all(config)
+    data = arrays(results, config.strategies, 3, 6)
+    fig = trajectories_figure(config, data, summarise(config, results, 0.0))
+    panels = [ax for ax in fig.axes if ax.get_visible()]
+    try:
+        # the legend's panel: one line a run (loc="best" keeps the legend off them), and the median run
+        assert len([ln for ln in panels[0].get_lines() if ln.get_linewidth() == 0.6]) == 3
+        for ax, s in zip(panels[1:], config.strategies[1:]):
+            (runs,) = [c for c in ax.collections if isinstance(c, LineCollection)]
+            drawn = runs.get_segments()
+            assert len(drawn) == 3
+            for i, path in enumerate(drawn):
+                assert np.allclose(path[1:, 0], data[s]["robot_y"][i, :, 0])       # east right
+                assert np.allclose(path[1:, 1], data[s]["robot_x"][i, :, 0])       # north up
+                assert tuple(path[0]) == (scn.start[1], scn.start[0])
+    finally:
+        plt.close(fig)
+    # the same paths as Line2D and as one collection: the same pixels
+    pngs = []
+    for as_lines in (True, False):
+        fig, ax = plt.subplots(figsize=(3, 3))
+        paths = np.stack([data["random"]["robot_y"][:, :, 0], data["random"]["robot_x"][:, :, 0]], axis=-1)
+        paths[1, 2:4] = np.nan                                                      # a gap, as a run without a pose
+        if as_lines:
+            for p in paths:
+                ax.plot(p[:, 0], p[:, 1], color="C1", lw=0.6, alpha=0.3)
+        else:
+            ax.add_collection(LineCollection(paths, colors=["C1"], linewidths=0.6, alpha=0.3, capstyle="projecting",
+                                             joinstyle="round"), autolim=False)
+        ax.set_xlim(np.nanmin(paths[..., 0]) - 1e-3, np.nanmax(paths[..., 0]) + 1e-3)
+        ax.set_ylim(np.nanmin(paths[..., 1]) - 1e-3, np.nanmax(paths[..., 1]) + 1e-3)
+        pngs.append(save_figure(fig, tmp_path / f"{as_lines}.png").read_bytes())
+    assert pngs[0] == pngs[1]
+
+
+def test_a_paired_figure_of_too_few_runs_draws_its_medians_and_no_interval():
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.compare import CompareConfig, run_all
+    from robustloc.sim.plots import paired_figure
+    from robustloc.sim.report import summarise
+
+    config = CompareConfig(scenario=load_scenario("paper-2016"), strategies=("identification-d", "straight"), runs=1,
+                           steps=6)
+    summary = summarise(config, run_all(config), 0.0)
+    assert summary["strategies"]["straight"]["paired"]["6"]["median_ratio_ci"] == [None, None]
+    for quantity in ("ratio", "difference"):
+        fig = paired_figure(config, summary, quantity=quantity)
+        try:
+            (ax,) = fig.axes
+            marks = [ln for ln in ax.get_lines() if ln.get_marker() not in ("None", None, "")]
+            bars = [ln for ln in ax.get_lines() if len(ln.get_ydata()) == 2 and ln.get_ydata()[0] == ln.get_ydata()[1]]
+            assert len(marks) == 3 and not bars            # a median a checkpoint, no interval
+            assert "(none: 1 run, fewer than 6)" in ax.get_title()
+        finally:
+            plt.close(fig)
+
+
+def test_a_crlb_figure_without_any_finite_bound_says_so_over_the_steps_run(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.compare import CompareConfig, run_all
+    from robustloc.sim.plots import crlb_figure
+    from robustloc.sim.report import arrays, summarise
+
+    # a source 1e7 m away after 6 steps of 1 cm: the bearings cannot localise it, no bound is finite
+    (tmp_path / "far.toml").write_text('name = "far"\nsource = [0.0, 1e7]\n')
+    config = CompareConfig(scenario=load_scenario(str(tmp_path / "far.toml")), strategies=("identification-d",),
+                           runs=2, steps=6)
+    results = run_all(config)
+    data = arrays(results, config.strategies, 2, 6)
+    assert not np.isfinite(data["identification-d"]["crlb"]).any()
+    fig = crlb_figure(config, data, summarise(config, results, 0.0))
+    try:
+        for ax in fig.axes:
+            assert ax.get_xlim() == (1.0, 6.0)
+            assert any(t.get_text().startswith(("no finite bound", "no run observable")) for t in ax.texts)
+    finally:
+        plt.close(fig)
+
+
+def test_a_saved_figure_is_drawn_once_after_its_layout(tmp_path, monkeypatch):
+    import matplotlib.figure
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.plots import save_figure
+
+    draws = []
+    draw = matplotlib.figure.Figure.draw
+    monkeypatch.setattr(matplotlib.figure.Figure, "draw", lambda self, r: (draws.append(1), draw(self, r))[1])
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    save_figure(fig, tmp_path / "f.png")
+    assert len(draws) == 1 and (tmp_path / "f.png").stat().st_size > 0
+
+
 def test_map_limits_keep_the_points_outside_the_paths():
     from robustloc.sim.plots import map_limits
 
@@ -331,11 +439,23 @@ def test_compare_console_line_names_the_claim_it_judges(tmp_path, capsys):
     line = capsys.readouterr().out.splitlines()[-1]
     claim = json.loads((out / "summary.json").read_text())["claims"]["best_30_percent_lower"]
     assert line.startswith("best uncertainty-aware rule: posterior-d")
-    # two runs cannot refute it: the line says so, with the reason
-    assert claim["result"] == "not testable" and claim["holds"] is None
+    # eight steps of 1 cm from 1 m: posterior-d diverges in both runs, which refutes it even on two
+    # runs; the line gives the verdict with its reason
+    assert claim["result"] == "does not hold" and claim["holds"] is False
+    assert claim["why"] == "every uncertainty-aware rule is refuted: posterior-d: 2 divergent run(s)"
     assert line.endswith(f"; any rule at least 30 % lower (CI upper end <= 0.70, p (Holm) < 0.05, no divergent run): "
-                         f"not testable "
-                         f"({claim['why']})")
+                         f"does not hold ({claim['why']})")
+
+
+def test_seeds_take_ranges():
+    from robustloc.sim.compare import _seed_list
+
+    assert _seed_list("0-3") == (0, 1, 2, 3) and _seed_list("7, 0-1") == (7, 0, 1) and _seed_list("4-4") == (4,)
+    assert _seed_list("2,5") == (2, 5) and _seed_list("-1") == (-1,)      # refused by the config: non-negative
+    with pytest.raises(ConfigError, match="range '3-1' is empty"):
+        _seed_list("3-1")
+    with pytest.raises(ConfigError, match=r"integers or ranges \(0,1,2 or 0-2\), got '0-x'"):
+        _seed_list("0-x")
 
 
 def test_seeds_side_by_side(tmp_path, capsys):

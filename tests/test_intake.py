@@ -3,6 +3,8 @@ and the SITL's idempotent re-sent target (a restarted service's re-send is no ne
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from test_policy import Outputs, _mav, _wire
@@ -454,7 +456,10 @@ def test_a_parked_vehicle_keeps_its_bearings_across_a_sample_lost_on_a_radio_lin
     tolerance), LOCAL_POSITION_NED at 4 Hz over a radio link that loses one sample: a bearing
     stamped in the lost sample's half-second is placed on the sample before it, as any
     other (it is where the service holds it to be), not refused, and health stays ok. The
-    same gap with a move past the tolerance refuses it."""
+    same gap with a move past the tolerance (30 cm) is bridged too: the bearing goes onto the
+    position interpolated between the samples around it (at the default max_acceleration of
+    1 m/s² within 1 m/s² x 0.45 s x 0.05 s / 2 = 1.1 cm of where the rover was); a gap of 3 s
+    (1.1 m off mid-gap) is not: refused, health degraded."""
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=1.0)
     journal = Journal(config.journal)
     core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
@@ -479,7 +484,19 @@ def test_a_parked_vehicle_keeps_its_bearings_across_a_sample_lost_on_a_radio_lin
         position(4.5, 0.3)                                   # 4.25 s lost, and 30 cm driven
         core.handle_bearing_payload(1, _b(4.45, 0.6, 2), 10.0)
         core.flush(10.0)
-        assert _gap_refusals(core) == 1 and [e.payload["seq"] for e in journal.events(("bearing",))] == [1]
+        assert _gap_refusals(core) == 0 and core.counters["bearing.gap_bridged"] == 1
+        rows = list(journal.events(("bearing",)))
+        assert [e.payload["seq"] for e in rows] == [1, 2]
+        odometry = list(journal.events(("odometry",)))[-1].payload
+        assert odometry["time"] == 4.45 and odometry["belief"][0] == pytest.approx(5.0 + 0.3 * 0.45 / 0.5)
+        assert rows[-1].payload["pose_index"] == len(core.vehicles[1].pose_times) - 1
+        assert core.health(True)["status"] == "ok"
+        position(7.5, 1.5)                                   # 3 s lost, and 1.2 m driven
+        core.handle_bearing_payload(1, _b(6.0, 0.7, 3), 10.0)
+        core.flush(10.0)
+        assert _gap_refusals(core) == 1 and [e.payload["seq"] for e in journal.events(("bearing",))] == [1, 2]
+        reason = core.rejections[-1].reason
+        assert "between them it may be 1.12 m off (max_acceleration 1 m/s²), more than the 0.1 m" in reason, reason
         assert core.health(True)["status"] == "degraded"
     finally:
         journal.close()
@@ -487,3 +504,166 @@ def test_a_parked_vehicle_keeps_its_bearings_across_a_sample_lost_on_a_radio_lin
 
 def _gap_refusals(core) -> int:
     return core.counters.get("bearing.in_telemetry_gap", 0)
+
+
+def test_a_bearing_in_a_gap_is_placed_when_its_sigma_times_the_range_bounds_the_interpolation(tmp_path):
+    """paper-2016's step (1 cm: an arrival tolerance of 1 mm), a rover driving 0.1 m/s with
+    LOCAL_POSITION_NED at 4 Hz and a goniometer at 4 Hz, the source ~1 m away: once the
+    source is estimated, a sample lost while it drives leaves a 0.5 s gap; at 0.375 s into it
+    the default 1 m/s² bounds the interpolation's error by 2.3 cm: far past the tolerance,
+    within the bearing's sigma (0.1 rad) times the least range the estimate allows. Placed,
+    between the samples; with no estimate of the source (its own tolerance alone) the same
+    gap refuses it."""
+    source = np.array([0.5, 1.0])
+
+    def drive(core, lose: float, samples: int):
+        mav = _mav(1)
+        for k in range(1, samples):
+            t = 1.0 + 0.25 * k
+            x = 0.025 * k
+            if abs(t - lose) > 1e-9:
+                core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), x, 0.0,
+                                                                                  0, 0, 0, 0)), 10.0)
+            bt = t - 0.125 if abs(t - 0.125 - lose) < 0.2 else t
+            az = math.atan2(source[1], source[0] - (bt - 1.0) * 0.1)
+            core.handle_bearing_payload(1, _b(bt, az, k), 10.0)
+            core.flush(10.0)
+
+    core, journal = _core(tmp_path)     # telemetry at 1.0 s, at (0, 0)
+    try:
+        drive(core, lose=7.0, samples=26)   # the sample at 7 s lost; the bearing of 7.125 s in its gap
+        assert core.snapshot.source is not None and core.snapshot.known_cov is not None
+        assert _gap_refusals(core) == 0 and core.counters["bearing.gap_bridged"] == 1
+        odometry = {e.payload["time"]: e.payload["belief"] for e in journal.events(("odometry",))}
+        assert odometry[7.125][0] == pytest.approx(0.1 * 6.125)
+        assert odometry[6.875][0] == pytest.approx(0.1 * 5.875)   # within the cadence: interpolated too
+    finally:
+        journal.close()
+    other = tmp_path / "no-estimate"
+    other.mkdir()
+    core, journal = _core(other)
+    try:
+        drive(core, lose=1.75, samples=5)   # the same gap before any estimate of the source
+        assert _gap_refusals(core) == 1 and "more than the 0.001 m its bearing tells" in core.rejections[-1].reason
+    finally:
+        journal.close()
+
+
+def test_the_telemetry_period_is_computed_once_per_sample_and_not_for_a_bearing_no_sample_brackets(
+        tmp_path, monkeypatch):
+    """The median of the last 8 intervals is kept until the next sample; a bearing at or
+    after the newest sample, the usual case, cannot be in a gap and asks for no period."""
+    from robustloc.service.vehicles import VehicleState
+
+    vs = VehicleState(vehicle=1)
+    for k in range(10):
+        vs.telemetry.append((0.25 * k, 0.0, 0.0))
+    assert vs.telemetry_period() == 0.25
+    vs.telemetry.append((2.5, 0.0, 0.0))
+    vs.telemetry.append((3.5, 0.0, 0.0))
+    vs.telemetry.append((4.5, 0.0, 0.0))
+    vs.telemetry.append((5.5, 0.0, 0.0))
+    vs.telemetry.append((6.5, 0.0, 0.0))
+    assert vs.telemetry_period() == 1.0     # recomputed: 5 of the last 8 intervals are 1 s
+    vs.telemetry.clear()
+    assert vs.telemetry_period() == 0.0
+
+    core, journal = _core(tmp_path)     # telemetry at 1.0 s, at (0, 0)
+    try:
+        calls = []
+        real = VehicleState.telemetry_period
+        monkeypatch.setattr(VehicleState, "telemetry_period", lambda self: calls.append(1) or real(self))
+        mav = _mav(1)
+        for k in range(1, 40):
+            t = 1.0 + 0.25 * k
+            core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), 0.01 * k, 0.0,
+                                                                              0, 0, 0, 0)), 10.0)
+            core.handle_bearing_payload(1, _b(t, 0.5, k), 10.0)   # at the newest sample: staged at once
+            core.flush(10.0)
+        assert len(list(journal.events(("bearing",)))) == 39 and calls == []
+    finally:
+        journal.close()
+
+
+def test_a_late_bearing_in_a_gap_is_judged_by_the_pose_it_goes_onto_not_the_interpolation(tmp_path):
+    """A rover driving 1 m/s with LOCAL_POSITION_NED at 4 Hz; the samples of 4.25-4.75 s are
+    lost (a 1 s gap, 1 m driven). Bearings at 4.0 s and 5.0 s make poses there; then one
+    stamped 4.6 s comes late (within the reorder window): the interpolation between the
+    samples around it is within 1 m/s² x 0.6 s x 0.4 s / 2 = 12 cm of where the rover was
+    (under the 20 cm tolerance), but a late bearing goes onto the existing pose nearest its
+    time (5.0 s, 40 cm on), not onto the interpolated position: judged by that, it is
+    refused (it went onto the pose of 4.0 s, 60 cm back). One at 4.1 s (within the
+    vehicle's cadence, no gap) goes onto the pose of 4.0 s, 10 cm back."""
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    journal = Journal(config.journal)
+    core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+    mav = _mav(1)
+
+    def bearing(t: float, seq: int) -> None:
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=0.5 + 0.01 * seq, frame="world",
+                                               sigma=1e-3, seq=seq).to_bytes(), 10.0)
+        core.flush(10.0)
+
+    try:
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        for k in range(17):
+            t = 1.0 + 0.25 * k
+            if not 4.1 < t < 4.9:   # 4.25, 4.5, 4.75 lost
+                core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), t - 1.0, 0.0,
+                                                                                  0, 1.0, 0, 0)), 10.0)
+        bearing(4.0, 1)
+        bearing(5.0, 2)
+        vs = core.vehicles[1]
+        assert [float(t) for t in vs.pose_times][-2:] == [4.0, 5.0]
+        bearing(4.6, 3)   # late: in the gap, and the pose at or before it is 0.6 m back
+        bearing(4.1, 4)   # late, within the cadence: the pose of 4.0 s, 0.1 m back (as it always was)
+        rows = [e.payload for e in journal.events(("bearing",))]
+        assert [p["seq"] for p in rows] == [1, 2, 4], rows
+        assert _gap_refusals(core) == 1 and core.counters.get("bearing.gap_bridged", 0) == 0
+        reason = core.rejections[-1].reason
+        assert "seq 3" in reason, reason
+        assert "the pose at 5.000 s it would go onto (it came late) is 0.4 m from there" in reason, reason
+        assert rows[-1]["pose_index"] == len(vs.pose_times) - 2   # 4.1 s: the pose of 4.0 s
+    finally:
+        journal.close()
+
+
+def test_a_late_bearing_goes_onto_the_pose_nearest_its_time_or_is_refused_when_that_is_too_far(tmp_path):
+    """Two sensors on a rover driving 1 m/s, LOCAL_POSITION_NED at 4 Hz with none lost: a
+    camera's bearings at 3.0 s and 5.0 s make poses there; then a goniometer's, with more
+    latency, stamped 4.9 s (0.1 s older than the newest pose, within the reorder window):
+    it goes onto the pose of 5.0 s, 10 cm from where the rover was (it went onto the pose
+    at or before its time: 3.0 s, 1.9 m back). One stamped 4.0 s, 1 m from either pose,
+    is refused (``bearing.late_off_pose``) rather than put 1 m from where it was taken."""
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    journal = Journal(config.journal)
+    core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+    mav = _mav(1)
+
+    def bearing(t: float, seq: int, sensor: str) -> None:
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=0.5 + 0.01 * seq, frame="world",
+                                               sigma=1e-3, seq=seq, sensor=sensor).to_bytes(), 10.0)
+        core.flush(10.0)
+
+    try:
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        for k in range(21):
+            t = 1.0 + 0.25 * k
+            core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), t - 1.0, 0.0,
+                                                                              0, 1.0, 0, 0)), 10.0)
+        bearing(3.0, 1, "camera")
+        bearing(5.0, 2, "camera")
+        bearing(4.9, 3, "goniometer")
+        bearing(4.0, 4, "goniometer")
+        vs = core.vehicles[1]
+        times = [float(t) for t in vs.pose_times]
+        placed = {p["seq"]: times[p["pose_index"]] for p in (e.payload for e in journal.events(("bearing",)))}
+        assert placed == {1: 3.0, 2: 5.0, 3: 5.0}, placed
+        assert core.counters["bearing.late_off_pose"] == 1 and _gap_refusals(core) == 0
+        reason = core.rejections[-1].reason
+        assert "goniometer seq 4: timestamp 4.000 s came late" in reason and "at 3.000 s, is 1 m from where it " \
+            "was, more than the 0.2 m its bearing tells" in reason, reason
+    finally:
+        journal.close()
