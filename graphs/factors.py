@@ -182,8 +182,9 @@ def odometry_factor(key_a: int, key_b: int, displacement, heading: float, motion
     cov = floored_odometry_covariance(motion, d, heading_std) if covariance is None else covariance
     noise = gtsam.noiseModel.Gaussian.Covariance(cov)
     h = float(wrap_angle(heading))
+    dd = (d0, d1)       # Python floats: the same subtractions as numpy's scalars, without their overhead
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
-        return odometry_error(values.atPose2(key_a), values.atPose2(key_b), d, h, jacobians)
+        return odometry_error(values.atPose2(key_a), values.atPose2(key_b), dd, h, jacobians)
 
     return gtsam.CustomFactor(noise, [key_a, key_b], error)
