@@ -672,9 +672,9 @@ class VehicleControl:
         """Another ground station drove ``vs``: paused by its operator, if the service drives it."""
         if not self._watching(vs):
             return
+        self._operator_takeover(vs, reason)
         if vs.link == Link.READY:   # no arrival timeouts or re-sends while it is someone else's
             vs.link = Link.CONFIGURING
-        self._operator_takeover(vs, reason)
 
     def _on_origin(self, vs: VehicleState, o: GlobalOrigin) -> None:
         """GPS_GLOBAL_ORIGIN: the geodetic point of the vehicle's LOCAL_NED origin. The first
@@ -823,10 +823,6 @@ class VehicleControl:
             # a pilot's mode never is
             back = vs.back_wall is not None and now - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
             own = back and vs.armed and vs.mode in FAILSAFE_MODES
-            if vs.link == Link.READY:
-                log.warning("vehicle %d left GUIDED/armed (mode %s armed %s)", vehicle, vs.mode, vs.armed)
-                vs.link = Link.CONFIGURING
-                vs.clock_checked = not (vs.telemetry or vs.pose_times)
             if not (own and self.config.auto_resume_after_own_failsafe):
                 where = ("" if not back else " while the service was down" if vs.back_after_restart
                          else " while its link was lost")
@@ -841,7 +837,11 @@ class VehicleControl:
                     vs.boot_like, vs.clock_checked = (reason, now), False
                     self.counters["vehicle.boot_like_change"] += 1
                 else:
-                    self._operator_takeover(vs, reason)
+                    self._operator_takeover(vs, reason)   # journaled before the link changes below
+            if vs.link == Link.READY:
+                log.warning("vehicle %d left GUIDED/armed (mode %s armed %s)", vehicle, vs.mode, vs.armed)
+                vs.link = Link.CONFIGURING
+                vs.clock_checked = not (vs.telemetry or vs.pose_times)
         if self.mission == Mission.COMPLETED and vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED):
             # the mission is over (it never runs again): the link says what the vehicle is in
             vs.link = Link.READY if guided else Link.CONNECTED
@@ -987,26 +987,32 @@ class VehicleControl:
         reported (``link`` rebooted, ``vehicle.rebooted``, health degraded). The mission goes
         on with the others; with none left it stops."""
         newest = vs.newest_time
-        log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, newest)
-        self.counters["vehicle.rebooted"] += 1
-        # journaled (with the mission's stop it causes, in one transaction): a restart keeps it out
+        # journaled (with the mission's stop it causes, in one transaction) before anything
+        # changes: a restart keeps it out
         fact = ("control", vs.vehicle, self._link_fact(vs, "rebooted", f"its clock went back from {newest:.3f} s "
                                                                         f"to {t:.3f} s"))
-        vs.phase = Phase.OUT
         stops = self.mission in (Mission.RUNNING, Mission.PAUSED) and all(
-            o.phase == Phase.OUT for o in self.vehicles.values())
-        if not stops:
-            self.journal.append_many([fact])
-        vs.link, vs.target, vs.arrival_time = Link.REBOOTED, None, None
-        vs.boot_like = None   # its boot's MANUAL (or INITIAL_MODE), disarmed: no operator's
-        for b in [h for _w, h in vs.held] + [s for s, _unix in vs.suspect]:
-            self.reject("bearing", f"vehicle {vs.vehicle} rebooted: bearing at {b.time:.3f} s not used", publish=False)
-        vs.held, vs.suspect = [], []
-        self.reject("vehicle", f"vehicle {vs.vehicle} rebooted (its clock went back from {newest:.1f} s "
-                               f"to {t:.1f} s): out of the mission, no longer commanded")
+            o is vs or o.phase == Phase.OUT for o in self.vehicles.values())
+
+        def out() -> None:
+            log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, newest)
+            self.counters["vehicle.rebooted"] += 1
+            vs.phase, vs.journaled_link = Phase.OUT, "rebooted"
+            vs.link, vs.target, vs.arrival_time = Link.REBOOTED, None, None
+            vs.boot_like = None   # its boot's MANUAL (or INITIAL_MODE), disarmed: no operator's
+            for b in [h for _w, h in vs.held] + [s for s, _unix in vs.suspect]:
+                self.reject("bearing", f"vehicle {vs.vehicle} rebooted: bearing at {b.time:.3f} s not used",
+                            publish=False)
+            vs.held, vs.suspect = [], []
+            self.reject("vehicle", f"vehicle {vs.vehicle} rebooted (its clock went back from {newest:.1f} s "
+                                   f"to {t:.1f} s): out of the mission, no longer commanded")
+
         if stops:
-            self._set_mission(Mission.STOPPED, "every vehicle rebooted", also=[fact])
-        elif self.mission in (Mission.RUNNING, Mission.PAUSED):
+            self._set_mission(Mission.STOPPED, "every vehicle rebooted", also=[fact], then=out)
+            return
+        self.journal.append_many([fact])
+        out()
+        if self.mission in (Mission.RUNNING, Mission.PAUSED):
             self._check_completion()
 
     def _configure(self, vs: VehicleState, now: float) -> None:
@@ -1022,6 +1028,7 @@ class VehicleControl:
         if vs.mode == GUIDED and vs.armed and vs.control == Control.SERVICE:
             if vs.journaled_link != "ready":   # a restart judges the vehicle against it (left_as)
                 self.journal.append("control", self._link_fact(vs, "ready", "GUIDED and armed"), vehicle=vs.vehicle)
+                vs.journaled_link = "ready"
             vs.link, vs.ready_wall, vs.commanded = Link.READY, now, True
             vs.configure_commands = 0
             log.info("vehicle %d ready (GUIDED, armed)", vs.vehicle)
@@ -1100,9 +1107,12 @@ class VehicleControl:
         snap = self.snapshot
         if (self.config.covariance_budget > 0 and snap is not None and snap.observable
                 and math.sqrt(max(np.linalg.eigvalsh(snap.source_cov)[-1], 0.0)) <= self.config.covariance_budget):
-            for other in self.vehicles.values():
-                other.phase = Phase.DONE
-            self._set_mission(Mission.COMPLETED, f"covariance budget met: sigma_max <= {self.config.covariance_budget} m")
+            def done() -> None:
+                for other in self.vehicles.values():
+                    other.phase = Phase.DONE
+
+            self._set_mission(Mission.COMPLETED, f"covariance budget met: sigma_max <= {self.config.covariance_budget} m",
+                              then=done)
             return
         self._check_completion()
 
@@ -1203,9 +1213,9 @@ class VehicleControl:
 
     def _link_fact(self, vs: VehicleState, link: str, reason: str, **extra: Any) -> dict[str, Any]:
         """The ``control`` journal event of a link fact of ``vs`` (``link``: ready, own-change,
-        rebooted) that a restart needs (:meth:`Recovery._restore_link`); noted as the last
-        one journaled."""
-        vs.journaled_link = link
+        rebooted) that a restart needs (:meth:`Recovery._restore_link`). Changes nothing: the
+        caller notes it as the last one journaled (:attr:`VehicleState.journaled_link`) once
+        its row is written."""
         return {"vehicle": vs.vehicle, "control": vs.control, "link": link, "reason": reason, **extra}
 
     def _own_fact(self, vs: VehicleState, cmd: SetMode | Arm, reason: str) -> dict[str, Any]:
@@ -1221,6 +1231,7 @@ class VehicleControl:
         caller has journaled it), so that a restart expects it too."""
         if why is not None:
             self.journal.append("control", self._own_fact(vs, cmd, why), vehicle=vs.vehicle)
+        vs.journaled_link = "own-change"
         vs.own_change = (cmd.mode, None, now) if isinstance(cmd, SetMode) else (None, cmd.arm, now)
         vs.guided_asked = False   # its own HOLD (or disarm) supersedes a GUIDED it asked for
         self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd))
@@ -1231,11 +1242,14 @@ class VehicleControl:
         of its own (a dead or unreachable sensor): no further move; HOLD where it is (the
         on_complete hold), health degraded, until a bearing of its own comes or a resume."""
         n = vs.blind_moves
+        hold = SetMode(HOLD)
+        self.journal.append("control", self._own_fact(vs, hold, f"no bearings: held after {n} moves without one"),
+                            vehicle=vs.vehicle)
         vs.phase, vs.target, vs.arrival_time = Phase.NO_BEARINGS, None, None
         self.counters["vehicle.held_no_bearings"] += 1
         self.reject("mission", f"vehicle {vs.vehicle}: no bearings ({n} moves without a new bearing of its "
                                "own): held (HOLD) until one comes")
-        self._command_own(vs, SetMode(HOLD), now, why=f"no bearings: held after {n} moves without one")
+        self._command_own(vs, hold, now, why=None)
         self.out.commands_sent()
 
     def _count_blind_afresh(self, vs: VehicleState, why: str) -> None:
@@ -1281,25 +1295,26 @@ class VehicleControl:
 
     def _operator_takeover(self, vs: VehicleState, reason: str) -> None:
         """A ground station took ``vs`` over: stop commanding it at once (journaled)."""
-        vs.report_gate = None   # an operator's: nothing to wait for (a resume of it is a human's word)
         if vs.control == Control.OPERATOR:
+            vs.report_gate = None   # an operator's: nothing to wait for (a resume of it is a human's word)
             return
+        self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason},
+                            vehicle=vs.vehicle)
+        vs.report_gate = None
         vs.control, vs.control_reason = Control.OPERATOR, reason
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
-        self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": reason},
-                            vehicle=vs.vehicle)
         self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "
                                f'{{"command": "resume", "vehicle": {vs.vehicle}}}')
 
     def release_operator(self, vs: VehicleState, now: float, reason: str) -> None:
         """Hand ``vs`` back to the service (an explicit resume): journaled, then configure."""
+        self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.SERVICE, "reason": reason},
+                            vehicle=vs.vehicle)
         vs.control, vs.control_reason = Control.SERVICE, ""
         vs.forget_targets()   # the operator's destination stands until the service's next target
         vs.report_gate = None   # a human handed it back: no wait from before overrules that
         self.counters["vehicle.resumed"] += 1
-        self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": reason},
-                            vehicle=vs.vehicle)
         self._count_blind_afresh(vs, reason)
         if vs.link == Link.READY:
             vs.link = Link.CONFIGURING

@@ -635,3 +635,78 @@ def test_a_read_only_open_that_sqlite_cannot_make_reads_the_file_itself_only_wit
     assert (replay, export) == (1, 1) and len(err) == 2, err
     assert all(f"cannot read journal {path}: unable to open database file" in line for line in err), err
     assert all("immutable" not in u for u in opened), opened
+
+
+def _refuse(path: Path, kind: str) -> None:
+    """The real journal file refuses every row of ``kind`` (a trigger that RAISEs)."""
+    with sqlite3.connect(str(path)) as db:
+        db.execute(f"CREATE TRIGGER no_{kind} BEFORE INSERT ON events WHEN NEW.kind = '{kind}' "
+                   f"BEGIN SELECT RAISE(ABORT, 'no room for a {kind} row'); END")
+
+
+def _accept(path: Path, kind: str) -> None:
+    with sqlite3.connect(str(path)) as db:
+        db.execute(f"DROP TRIGGER no_{kind}")
+
+
+def _take_over(rig: OneRover) -> None:
+    rig.msg(rig.mav.heartbeat_encode(10, 3, 1 | 128, 0, 4))      # MANUAL, armed: a ground station's
+
+
+def _hand_back(rig: OneRover) -> None:
+    rig.core.mission_command("resume", vehicle=1)
+
+
+def _reboot(rig: OneRover) -> None:
+    """Telemetry behind the newest sample for REBOOT_CONFIRM s of wall time: its clock went back."""
+    from robustloc.service.vehicles import REBOOT_CONFIRM, REBOOT_SAMPLES
+    for i in range(REBOOT_SAMPLES):
+        rig.now += REBOOT_CONFIRM / (REBOOT_SAMPLES - 1)
+        rig.msg(rig.mav.local_position_ned_encode(10 + i, rig.x, rig.y, 0, 0, 0, 0))
+
+
+@pytest.mark.parametrize("transition", ["takeover", "hand-back", "reboot"])
+def test_a_control_transition_whose_journal_write_fails_changes_nothing(tmp_path, transition):
+    """A ground station's takeover, the hand-back to the service and a reboot (which, the only
+    vehicle, stops the mission in the same transaction) are journaled before anything
+    changes: with the real journal refusing the control row, the transition raises
+    JournalError and the vehicle, the mission, the counters and what was sent are as they
+    were; once the file takes the row again the same input makes the transition."""
+    path = tmp_path / "j.db"
+    rig = OneRover(path)
+    try:
+        for _ in range(3):
+            rig.step()
+        core, vs = rig.core, rig.core.vehicles[1]
+        if transition == "hand-back":
+            _take_over(rig)
+            assert vs.control == "paused-by-operator"
+        act = {"takeover": _take_over, "hand-back": _hand_back, "reboot": _reboot}[transition]
+
+        def state():
+            return (core.mission, core.mission_reason, vs.control, vs.control_reason, vs.link, vs.phase,
+                    vs.target, vs.journaled_link, vs.report_gate, len(rig.out.sent),
+                    # every counter but the messages' own (counted as they come)
+                    {k: n for k, n in core.counters.items() if not k.startswith("mavlink.")},
+                    rig.journal.deferred)
+
+        before, rows = state(), _durable(path)
+        _refuse(path, "control")
+        with pytest.raises(JournalError, match="no room for a control row"):
+            act(rig)
+        assert state() == before and _durable(path) == rows
+        _accept(path, "control")
+        act(rig)
+        control = [r for r in _durable(path)[len(rows):] if r[0] == "control"]
+        assert control == [("control", 1)], _durable(path)[len(rows):]
+        if transition == "takeover":
+            assert vs.control == "paused-by-operator" and vs.link == "configuring"
+            assert core.counters["vehicle.paused_by_operator"] == 1 and core.mission == "running"
+        elif transition == "hand-back":
+            assert vs.control == "service" and core.counters["vehicle.resumed"] == 1
+        else:
+            assert vs.phase == "out" and vs.link == "rebooted" and core.counters["vehicle.rebooted"] == 1
+            assert core.mission == "stopped" and core.mission_reason == "every vehicle rebooted"
+            assert _durable(path)[-1][0] == "mission"   # the stop, in the reboot's transaction
+    finally:
+        rig.journal.close()
