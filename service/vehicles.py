@@ -1111,8 +1111,8 @@ class VehicleControl:
                 for other in self.vehicles.values():
                     other.phase = Phase.DONE
 
-            self._set_mission(Mission.COMPLETED, f"covariance budget met: sigma_max <= {self.config.covariance_budget} m",
-                              then=done)
+            self._set_mission(Mission.COMPLETED,
+                              f"covariance budget met: sigma_max <= {self.config.covariance_budget} m", then=done)
             return
         self._check_completion()
 
