@@ -480,7 +480,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
             self._commit(entering, entry[0] if entering else None, entry[3] if entering else ())
             if self._entered and sum(self._gate_recent) >= LOCKOUT_REFUSED:
                 log.warning("the gate refused %d of the last %d bearings: restarting from the records",
-                            sum(self._gate_recent), len(self._gate_recent))
+                            sum(self._gate_recent), len(self._gate_recent), extra={"gate_restart": True})
                 self.restarts += 1
                 self._regated = set()      # the estimate was wrong: its re-gate verdicts too
                 reason = self._restart()

@@ -166,7 +166,22 @@ def run_specs(specs: list[RunSpec], jobs: int = 1, progress: bool = False) -> li
                     bar.update(1)
     finally:
         bar.close()
+    for line in gate_restart_lines(results):
+        log.warning("%s", line)
     return results
+
+
+def gate_restart_lines(results: list[RunResult]) -> list[str]:
+    """One line per (scenario, strategy) whose runs' estimator restarted from its records
+    because the gate refused most new bearings (:attr:`RunResult.gate_restarts`): the count,
+    and in how many of its runs. What the estimator warns at each restart (a service's
+    operator needs each) a comparison says once, in merge order."""
+    runs: dict[tuple[str, str], list[int]] = {}
+    for res in results:
+        runs.setdefault((res.spec.scenario.name, res.spec.strategy), []).append(res.gate_restarts)
+    return [f"{scenario}, {strategy}: the gate refused most new bearings and the estimate restarted from its "
+            f"records {sum(n)} time{'s' if sum(n) > 1 else ''}, in {sum(1 for k in n if k)} of {len(n)} runs"
+            for (scenario, strategy), n in runs.items() if any(n)]
 
 
 def _progress(total: int, enabled: bool):
@@ -574,6 +589,7 @@ def _run(args) -> int:
 
 
 __all__ = ["GRID_FLAGS", "OUTPUT_FILES", "CompareConfig", "CompareResult", "check_output_dir", "clear_previous_outputs",
-           "compare", "compare_config", "compare_seeds", "csv_text", "grid_overrides", "make_output_dir",
+           "compare", "compare_config", "compare_seeds", "csv_text", "gate_restart_lines", "grid_overrides",
+           "make_output_dir",
            "stale_outputs",
            "previous_outputs", "project_log_level", "register", "run", "run_all", "run_specs"]

@@ -468,3 +468,60 @@ def test_seeds_side_by_side(tmp_path, capsys):
     assert [s["seed"] for s in a] == [0, 1]
     assert cli_main(["compare", "--seeds", "0,x", "--out", str(tmp_path)]) == 1
     assert "--seeds" in capsys.readouterr().err
+
+
+# --- the gate's restarts under heavy outliers -------------------------------------------------
+
+def _half_outliers(tmp_path):
+    path = tmp_path / "outliers-50.toml"
+    path.write_text('name = "outliers-50"\noutlier_rate = 0.5\n')
+    return path
+
+
+def test_a_run_counts_the_gates_restarts_that_the_estimator_warns_of_elsewhere(tmp_path, caplog):
+    """Outside a comparison (the service, a script) each restart of the estimator because the
+    gate refused most new bearings is a warning; a comparison's run counts them instead, the
+    same ones, and its rows are the same."""
+    from robustloc.sim.compare_run import _simulate_run
+
+    scn = load_scenario(str(_half_outliers(tmp_path)))
+    spec = RunSpec(scn, "identification-d", "graph", 0, 0, scn.steps)
+    caplog.set_level("WARNING", logger="robustloc.graphs.estimator")
+    alone = _simulate_run(spec)
+    warned = [r for r in caplog.records if getattr(r, "gate_restart", False)]
+    assert alone.gate_restarts > 0 and len(warned) == alone.gate_restarts
+    assert all(r.getMessage().startswith("the gate refused ") for r in warned)
+    caplog.clear()
+    counted = simulate_run(spec)
+    assert not [r for r in caplog.records if getattr(r, "gate_restart", False)]
+    assert counted.gate_restarts == alone.gate_restarts and counted.rows == alone.rows
+
+
+def test_compare_with_heavy_outliers_says_the_gates_restarts_once_per_strategy(tmp_path, capfd, caplog):
+    """``robustloc compare`` over two worker processes: no warning per restart (the workers'
+    stderr), one line per strategy with the count (the runs' own, as one process counts
+    them) instead, none with --quiet."""
+    from robustloc.sim.compare import CompareConfig, run_all
+
+    scenario = _half_outliers(tmp_path)
+    strategies = ("identification-d", "straight")
+    args = ["compare", "--scenario", str(scenario), "--runs", "3", "--jobs", "2", "--strategies", ",".join(strategies),
+            "--no-figures"]
+    caplog.set_level("WARNING", logger="robustloc")
+
+    def said() -> list[str]:
+        return [r.getMessage() for r in caplog.records if "the gate refused" in r.getMessage()]
+
+    assert cli_main(args + ["--quiet", "--out", str(tmp_path / "quiet")]) == 0
+    assert said() == [] and "the gate refused" not in capfd.readouterr().err
+    assert cli_main(args + ["--out", str(tmp_path / "out")]) == 0
+    assert "the gate refused" not in capfd.readouterr().err
+    scn = load_scenario(str(scenario))
+    results = run_all(CompareConfig(scenario=scn, strategies=strategies, runs=3, steps=scn.steps))
+    expected = []
+    for s in strategies:
+        n = [r.gate_restarts for r in results if r.spec.strategy == s]
+        assert sum(n) > 0
+        expected.append(f"outliers-50, {s}: the gate refused most new bearings and the estimate restarted from its "
+                        f"records {sum(n)} times, in {sum(1 for k in n if k)} of 3 runs")
+    assert said() == expected * 2   # the CLI's comparison, then this one's (the same runs)
