@@ -293,8 +293,9 @@ def _compare_stderr(tmp_path, *flags) -> str:
 
 
 def test_quiet_keeps_estimator_warnings_off_stderr_in_workers_too(tmp_path):
-    # the scenario makes the estimator's gate warn (shown without --quiet) ...
-    assert "WARNING robustloc.graphs.estimator" in _compare_stderr(tmp_path)
+    # the scenario makes the estimator's gate restart, which the comparison warns of once (shown
+    # without --quiet) ...
+    assert "WARNING robustloc.sim.compare: outliers, posterior-d: the gate refused" in _compare_stderr(tmp_path)
     # ... and --quiet keeps them off stderr, in process and in spawned workers
     assert "WARNING" not in _compare_stderr(tmp_path, "--quiet")
     assert "WARNING" not in _compare_stderr(tmp_path, "--quiet", "--jobs", "2")
