@@ -44,7 +44,7 @@ import numpy as np
 from robustloc.graphs.planner import kernel_loaded
 from robustloc.graphs.records import model_floors
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
-from robustloc.sim.stats import (MIN_CI_RUNS, bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
+from robustloc.sim.stats import (MIN_CI_RUNS, P95_CI_RUNS, bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
                                  paired_comparison, steps_to_accuracy, verdict, worst_case_percentile)
 from robustloc.sim.strategies import family
 
@@ -152,7 +152,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
             entry["mean_error"][key] = _num(np.mean(e_fin)) if e_fin.size else None
             entry["mean_error_ci"][key] = [_num(v) for v in bootstrap_ci(e_fin, np.mean, rng)]
             entry["p95_error"][key] = _num(_p95(e_worst))
-            entry["p95_error_ci"][key] = [_num(v) for v in bootstrap_ci(e_worst, _p95, rng)]
+            entry["p95_error_ci"][key] = [_num(v) for v in bootstrap_ci(e_worst, _p95, rng, min_n=P95_CI_RUNS)]
             entry["missing_estimates"][key] = int(missing.sum())
         last = err[:, -1]
         fin = np.isfinite(last)

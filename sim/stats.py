@@ -33,25 +33,46 @@ import numpy as np
 BOOTSTRAP = 2000
 #: largest number of non-zero pairs for which the signed-rank null is computed exactly
 EXACT_MAX = 400
-#: the fewest values of which :func:`bootstrap_ci` gives a 95 % interval
-MIN_CI_RUNS = 6
 
 
-def bootstrap_ci(values, stat, rng: np.random.Generator, n: int = BOOTSTRAP) -> tuple[float, float]:
+def min_runs_for_quantile_ci(q: float, level: float = 0.95) -> int:
+    """The fewest values whose range covers their ``q``-quantile (0 < q < 1) with probability
+    ``level``: the smallest n with 1 - q^n - (1 - q)^n >= level (the range misses it only when
+    every value is on one side). An interval between the values, a bootstrap one included,
+    covers it no more often, so with fewer none is a ``level`` interval: 6 for a median, 59
+    for a 95th percentile."""
+    if not (0.0 < q < 1.0 and 0.0 < level < 1.0):
+        raise ValueError(f"min_runs_for_quantile_ci: q and level must be in (0, 1), got {q!r}, {level!r}")
+    n = 1
+    while 1.0 - q**n - (1.0 - q) ** n < level:
+        n += 1
+    return n
+
+
+#: the fewest values of which :func:`bootstrap_ci` gives a 95 % interval of a median (or,
+#: as a floor, of a mean: no number of values guarantees a mean's coverage)
+MIN_CI_RUNS = min_runs_for_quantile_ci(0.5)
+#: the fewest values of which it gives a 95 % interval of a 95th percentile
+P95_CI_RUNS = min_runs_for_quantile_ci(0.95)
+
+
+def bootstrap_ci(values, stat, rng: np.random.Generator, n: int = BOOTSTRAP,
+                 min_n: int = MIN_CI_RUNS) -> tuple[float, float]:
     """Percentile bootstrap 95 % CI of ``stat(values, axis=1)`` over resampled runs; (nan,
-    nan) for fewer than :data:`MIN_CI_RUNS` values.
+    nan) for fewer than ``min_n`` values (:data:`MIN_CI_RUNS`, a median's; a 95th
+    percentile needs :data:`P95_CI_RUNS`).
 
     For paired data pass the per-run paired quantity (ratio, difference, win): resampling
     its entries resamples the pairs. With fewer than 6 values no interval between them is a
     95 % interval of their median (the range of n runs covers it with probability
     1 - 2^(1-n), 94 % for 5; a bootstrap interval lies inside that range, and one run's is
-    a point): nan, though the draws are still taken, so the intervals computed after it from
-    the same ``rng`` do not depend on it."""
+    a point; :func:`min_runs_for_quantile_ci` for other quantiles): nan, though the draws are
+    still taken, so the intervals computed after it from the same ``rng`` do not depend on it."""
     x = np.asarray(values, dtype=float)
     if x.size == 0:
         return (math.nan, math.nan)
     idx = rng.integers(0, x.size, size=(n, x.size))
-    if x.size < MIN_CI_RUNS:
+    if x.size < min_n:
         return (math.nan, math.nan)
     s = stat(x[idx], axis=1)
     with np.errstate(invalid="ignore"):
@@ -300,7 +321,7 @@ def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
     return out
 
 
-__all__ = ["BOOTSTRAP", "EXACT_MAX", "MIN_CI_RUNS", "bootstrap_ci", "chi2_even_quantile", "chi2_even_sf", "holm",
-           "min_runs_for_significance", "nees_test", "paired_comparison", "paired_ratio", "smallest_signed_rank_p",
+__all__ = ["BOOTSTRAP", "EXACT_MAX", "MIN_CI_RUNS", "P95_CI_RUNS", "bootstrap_ci", "chi2_even_quantile", "chi2_even_sf", "holm",
+           "min_runs_for_quantile_ci", "min_runs_for_significance", "nees_test", "paired_comparison", "paired_ratio", "smallest_signed_rank_p",
            "steps_to_accuracy", "verdict", "wilcoxon_signed_rank",
            "worst_case_percentile"]

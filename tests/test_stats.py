@@ -8,13 +8,16 @@ import math
 import numpy as np
 import pytest
 
+from robustloc.sim.report import _p95
 from robustloc.sim.stats import (
     MIN_CI_RUNS,
+    P95_CI_RUNS,
     _signed_rank_null,
     bootstrap_ci,
     chi2_even_quantile,
     chi2_even_sf,
     holm,
+    min_runs_for_quantile_ci,
     min_runs_for_significance,
     nees_test,
     paired_comparison,
@@ -206,3 +209,23 @@ def test_no_bootstrap_interval_from_fewer_runs_than_a_95_percent_interval_of_a_m
     bootstrap_ci(np.ones(3) + 1.0, np.median, b)
     x = np.random.default_rng(9).lognormal(size=40)
     assert bootstrap_ci(x, np.median, a) == bootstrap_ci(x, np.median, b)
+
+
+def test_a_95th_percentile_gets_no_bootstrap_interval_from_fewer_runs_than_can_cover_it():
+    # the range of n values covers their q-quantile with probability 1 - q^n - (1-q)^n, and
+    # a bootstrap interval lies inside that range: for the 95th percentile below 95 % up to
+    # 58 values (26 % at the median's 6), so no interval from fewer
+    assert min_runs_for_quantile_ci(0.5) == MIN_CI_RUNS == 6
+    assert min_runs_for_quantile_ci(0.95) == P95_CI_RUNS == 59
+    assert 1 - 0.95**58 - 0.05**58 < 0.95 <= 1 - 0.95**59 - 0.05**59
+    rng = np.random.default_rng(4)
+    # what the interval of 20 uniform values would cover: the true 95th percentile (0.95) far less often than 95 %
+    covered = 0
+    for _ in range(200):
+        lo, hi = bootstrap_ci(rng.uniform(size=20), _p95, rng, min_n=MIN_CI_RUNS)
+        covered += lo <= 0.95 <= hi
+    assert covered / 200 < 0.8
+    for n in (6, 20, 58):
+        assert all(math.isnan(v) for v in bootstrap_ci(rng.uniform(size=n), _p95, rng, min_n=P95_CI_RUNS))
+    lo, hi = bootstrap_ci(rng.uniform(size=59), _p95, rng, min_n=P95_CI_RUNS)
+    assert 0.0 <= lo < hi <= 1.0
