@@ -61,6 +61,14 @@ ESTIMATORS = ("graph", "implicit")
 DEFAULT_RUNS, DEFAULT_CANDIDATES = 200, 360
 
 
+#: upper bounds of a comparison's counts, checked before anything is built: the task list
+#: holds strategies x runs entries (--runs 10^11 took a GB in 15 s), a run's records grow with
+#: its steps, and each job is a spawned process
+MAX_ARGS = {"runs": 100_000, "steps": 100_000, "jobs": 256}
+MAX_WHY = {"runs": "100 000 runs a strategy are weeks of CPU", "steps": "a run's records grow with its steps",
+           "jobs": "each job is a process of its own"}
+
+
 @dataclass(frozen=True)
 class CompareConfig:
     """Arguments of one comparison (the CLI flags, validated)."""
@@ -84,6 +92,8 @@ class CompareConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ConfigError(f"{name} must be an integer >= {lo}{why.get(name, '')}, got {v!r}")
+            if name in MAX_ARGS and v > MAX_ARGS[name]:
+                raise ConfigError(f"{name} must be at most {MAX_ARGS[name]}, got {v!r}: {MAX_WHY[name]}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
         if self.estimator not in ESTIMATORS:
@@ -446,8 +456,13 @@ def compare_seeds(scenario: str | Scenario = "paper-2016", *, seeds: tuple[int, 
     return results
 
 
+#: most seeds one ``--seeds`` takes: a whole comparison each (1 000 of the default one are days)
+MAX_SEEDS = 1000
+
+
 def _seed_list(text: str) -> tuple[int, ...]:
-    """--seeds' seeds: comma-separated integers or inclusive ranges, "0,3" or "0-3" or "0-2,7"."""
+    """--seeds' seeds: comma-separated integers or inclusive ranges, "0,3" or "0-3" or "0-2,7";
+    at most MAX_SEEDS of them (counted before a range is built)."""
     seeds: list[int] = []
     try:
         for t in (t.strip() for t in text.split(",")):
@@ -460,9 +475,13 @@ def _seed_list(text: str) -> tuple[int, ...]:
             a, b = int(first), int(last)
             if b < a:
                 raise ConfigError(f"--seeds range {t!r} is empty: write the smaller seed first")
+            if len(seeds) + (b - a + 1) > MAX_SEEDS:
+                raise ConfigError(f"--seeds gives more than {MAX_SEEDS} seeds ({t!r}): one comparison runs per seed")
             seeds += range(a, b + 1)
     except ValueError:
         raise ConfigError(f"--seeds must be comma-separated integers or ranges (0,1,2 or 0-2), got {text!r}") from None
+    if len(seeds) > MAX_SEEDS:
+        raise ConfigError(f"--seeds gives {len(seeds)} seeds, more than {MAX_SEEDS}: one comparison runs per seed")
     return tuple(seeds)
 
 

@@ -448,7 +448,7 @@ def test_compare_console_line_names_the_claim_it_judges(tmp_path, capsys):
 
 
 def test_seeds_take_ranges():
-    from robustloc.sim.compare import _seed_list
+    from robustloc.sim.compare import MAX_SEEDS, _seed_list
 
     assert _seed_list("0-3") == (0, 1, 2, 3) and _seed_list("7, 0-1") == (7, 0, 1) and _seed_list("4-4") == (4,)
     assert _seed_list("2,5") == (2, 5) and _seed_list("-1") == (-1,)      # refused by the config: non-negative
@@ -456,6 +456,14 @@ def test_seeds_take_ranges():
         _seed_list("3-1")
     with pytest.raises(ConfigError, match=r"integers or ranges \(0,1,2 or 0-2\), got '0-x'"):
         _seed_list("0-x")
+    # a huge range is refused before it is built (0-100000000 built a list of 10^8 seeds)
+    assert len(_seed_list(f"0-{MAX_SEEDS - 1}")) == MAX_SEEDS
+    with pytest.raises(ConfigError, match=f"more than {MAX_SEEDS} seeds \\('0-100000000'\\)"):
+        _seed_list("0-100000000")
+    with pytest.raises(ConfigError, match=f"more than {MAX_SEEDS}"):
+        _seed_list(f"5000, 0-{MAX_SEEDS - 1}")
+    with pytest.raises(ConfigError, match=f"{MAX_SEEDS + 1} seeds, more than {MAX_SEEDS}"):
+        _seed_list(",".join(map(str, range(MAX_SEEDS + 1))))
 
 
 def test_seeds_side_by_side(tmp_path, capsys):
@@ -525,3 +533,14 @@ def test_compare_with_heavy_outliers_says_the_gates_restarts_once_per_strategy(t
         expected.append(f"outliers-50, {s}: the gate refused most new bearings and the estimate restarted from its "
                         f"records {sum(n)} times, in {sum(1 for k in n if k)} of 3 runs")
     assert said() == expected * 2   # the CLI's comparison, then this one's (the same runs)
+
+
+@pytest.mark.parametrize("flag,value", [("--runs", "100000000000"), ("--steps", "1000000000"), ("--jobs", "100000")])
+def test_huge_counts_are_refused_before_anything_is_built(tmp_path, capsys, flag, value):
+    """--runs 10^11 built its task list until the machine's memory ran out (a GB in 15 s),
+    --jobs 10^5 would spawn as many processes: refused in one line, nothing written."""
+    out = tmp_path / "out"
+    assert cli_main(["compare", flag, value, "--no-figures", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"must be at most" in err[0] and value in err[0], err
+    assert not out.exists()
