@@ -211,10 +211,8 @@ def test_a_config_change_whose_journal_write_fails_changes_nothing(tmp_path, cha
     done (which would complete the mission), raised, or any other key; once the file takes
     the row again the same change applies."""
     path = tmp_path / "j.db"
-    rig = OneRover(path)
+    rig = _stepped_rover(path)
     try:
-        for _ in range(3):
-            rig.step()
         core, vs = rig.core, rig.core.vehicles[1]
 
         def state():
@@ -222,16 +220,13 @@ def test_a_config_change_whose_journal_write_fails_changes_nothing(tmp_path, cha
                     dict(core.counters), len(rig.out.sent), rig.journal.deferred)
 
         before, rows = state(), _durable(path)
-        with sqlite3.connect(str(path)) as db:
-            db.execute("CREATE TRIGGER no_config BEFORE INSERT ON events WHEN NEW.kind = 'config' "
-                       "BEGIN SELECT RAISE(ABORT, 'no room for a config row'); END")
+        _refuse(path, "config")
         with pytest.raises(JournalError, match="no room for a config row"):
             core.change_config(change)
         assert state() == before and _durable(path) == rows
         rig.step()   # the service goes on as it was (another step, planned with the old config)
         assert vs.steps == before[4] + 1 and core.mission == "running" and core.config == before[0]
-        with sqlite3.connect(str(path)) as db:
-            db.execute("DROP TRIGGER no_config")
+        _accept(path, "config")
         core.change_config(change)
         assert all(getattr(core.config, k) == v for k, v in change.items()), core.config
         lowered = change.get("max_steps", 9) <= vs.steps
@@ -637,6 +632,18 @@ def test_a_read_only_open_that_sqlite_cannot_make_reads_the_file_itself_only_wit
     assert all("immutable" not in u for u in opened), opened
 
 
+def _stepped_rover(path: Path, steps: int = 3) -> OneRover:
+    """A :class:`OneRover` on the journal at ``path``, ``steps`` steps into its mission."""
+    rig = OneRover(path)
+    try:
+        for _ in range(steps):
+            rig.step()
+    except BaseException:
+        rig.journal.close()
+        raise
+    return rig
+
+
 def _refuse(path: Path, kind: str) -> None:
     """The real journal file refuses every row of ``kind`` (a trigger that RAISEs)."""
     with sqlite3.connect(str(path)) as db:
@@ -673,10 +680,8 @@ def test_a_control_transition_whose_journal_write_fails_changes_nothing(tmp_path
     JournalError and the vehicle, the mission, the counters and what was sent are as they
     were; once the file takes the row again the same input makes the transition."""
     path = tmp_path / "j.db"
-    rig = OneRover(path)
+    rig = _stepped_rover(path)
     try:
-        for _ in range(3):
-            rig.step()
         core, vs = rig.core, rig.core.vehicles[1]
         if transition == "hand-back":
             _take_over(rig)
