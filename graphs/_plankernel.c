@@ -57,10 +57,24 @@ static double criterion(int info, int name, double a, double b, double c) {
     return sqrt(lam_max);
 }
 
+/* a native float64: struct format "d" (numpy's), "@d" or "=d"; "<d" on a little-endian host */
+static int is_float64(const Py_buffer *view) {
+    const char *f = view->format;
+    if (!f || view->itemsize != 8) return 0;
+    if (*f == '@' || *f == '=') f++;
+#if PY_LITTLE_ENDIAN
+    else if (*f == '<') f++;
+#else
+    else if (*f == '>' || *f == '!') f++;
+#endif
+    return f[0] == 'd' && f[1] == '\0';
+}
+
 static int get(PyObject *obj, Py_buffer *view, int writable, const char *what) {
-    if (PyObject_GetBuffer(obj, view, writable ? PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS : PyBUF_C_CONTIGUOUS) < 0)
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0)
         return -1;
-    if (view->itemsize != 8) {
+    if (!is_float64(view)) {
         PyBuffer_Release(view);
         PyErr_Format(PyExc_TypeError, "%s must be a float64 buffer", what);
         return -1;

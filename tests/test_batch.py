@@ -5,6 +5,7 @@ update), so the batch is tested on exactly what an estimator would hand it.
 """
 
 import math
+import sys
 
 import gtsam
 import numpy as np
@@ -264,6 +265,19 @@ def test_the_kernels_sum_is_np_sum_bit_for_bit():
     for n in (*range(1, 2001), 4095, 4096, 8192, 8193, 65537, 262145):
         a = rng.standard_normal(n) * np.exp(rng.uniform(-35.0, 35.0, n))
         assert kernel.pairwise_sum(a) == float(np.sum(a)), n
+
+
+def test_the_kernels_take_only_native_float64_buffers():
+    """A buffer of another type of 8-byte items (int64, a byte-swapped float64, complex64)
+    is refused with a TypeError, not read as doubles; a float64 with an explicit native
+    byte order is taken."""
+    kernel = _kernel_or_fail()
+    swapped = ">f8" if sys.byteorder == "little" else "<f8"
+    for a in (np.arange(5), np.arange(5, dtype=swapped), np.arange(5, dtype=np.complex64)):
+        with pytest.raises(TypeError, match="float64 buffer"):
+            kernel.pairwise_sum(a)
+    native = "<f8" if sys.byteorder == "little" else ">f8"
+    assert kernel.pairwise_sum(np.arange(5, dtype=native)) == 10.0
 
 
 def _random_bearings(rng, n: int, case: int):
