@@ -280,10 +280,13 @@ class Recovery:
                     self._restore_link(vs, p)
                 elif vs is not None:
                     was = vs.control
-                    vs.control, vs.control_reason = Control(p["control"]), p.get("reason", "")
-                    if Control.OPERATOR in (was, vs.control):   # the state it is in is an operator's
+                    if Control.OPERATOR in (was, p["control"]):   # the state it is in is an operator's
                         vs.left_as, vs.own_change, vs.journaled_link = None, None, None
-                    if vs.control == Control.SERVICE:   # handed back (a resume): count afresh, as live
+                    if p["control"] == Control.OPERATOR:
+                        vs.control, vs.control_reason = Control.OPERATOR, p.get("reason", "")
+                    elif was == Control.OPERATOR:   # handed back by a resume: as live
+                        vs.handed_back()
+                    else:   # a held vehicle's start or resume: count afresh, as live
                         vs.blind_moves = 0
                 continue
             if ev.kind == "mission":

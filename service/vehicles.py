@@ -369,6 +369,15 @@ class VehicleState:
         self.blind_moves = self.blind_moves + 1 if self.bearings_used == self.bearings_at_plan else 0
         self.bearings_at_plan = self.bearings_used
 
+    def handed_back(self) -> None:
+        """Its operator hands it back (a resume, live or read back from the journal): the
+        service's again, its moves without a bearing counted from 0, and a move it was on
+        given up: that target was planned from where the vehicle was when the operator took
+        it, not from where the operator left it, so the service plans afresh from there."""
+        self.control, self.control_reason, self.blind_moves = Control.SERVICE, "", 0
+        if self.phase == Phase.MOVING:
+            self.phase, self.target, self.plan_time = Phase.IDLE, None, None
+
     def starved(self, limit: int) -> bool:
         """Its next move would be one more than ``limit`` in a row without a new bearing."""
         return self.bearings_used == self.bearings_at_plan and self.blind_moves >= limit
@@ -1311,7 +1320,7 @@ class VehicleControl:
         """Hand ``vs`` back to the service (an explicit resume): journaled, then configure."""
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.SERVICE, "reason": reason},
                             vehicle=vs.vehicle)
-        vs.control, vs.control_reason = Control.SERVICE, ""
+        vs.handed_back()
         vs.forget_targets()   # the operator's destination stands until the service's next target
         vs.report_gate = None   # a human handed it back: no wait from before overrules that
         self.counters["vehicle.resumed"] += 1

@@ -4,6 +4,7 @@ vehicle in when a mission ends (``on_complete``)."""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -11,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -23,6 +25,7 @@ from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
+from robustloc.sim.telemetry import latlon
 from test_sim_mavproxy import MAVPROXY, Lines
 
 PAPER = PRESETS["paper-2016"]
@@ -102,6 +105,61 @@ def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, ope
     # resume, and the on_complete HOLD at the service's stop
     assert [p["control"] for p in events if "link" not in p] == ["paused-by-operator", "service"]
     assert [p["link"] for p in events if "link" in p] == ["ready", "ready", "own-change"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_path):
+    """MAVProxy takes the rover on its way to the service's target (MANUAL), flies it 12 m
+    elsewhere ("guided"), and the resume hands it back: the service gives the old move up
+    and plans from the operator's point (one step away), not back to the old target."""
+    port = free_port("udp")
+    pair = open_zenoh_pair()
+    field = PRESETS["field-100m"]
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, scenario="field-100m",
+                           journal=str(tmp_path / "j.db"))
+    sitl = SitlVehicle(field, SitlConfig(vehicle=1, seed=8, lockstep=False, udp=(f"udpout:127.0.0.1:{port}",),
+                                         params=(("WP_SPEED", 1.0),)), session=pair.b)   # 2 s a step
+    proc, out = _mavproxy(tmp_path, port)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs = svc.core.vehicles[1]
+            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: vs.steps >= 2 and vs.phase == "moving" and sitl.state().moving, 60), \
+                (vs.steps, vs.phase)
+            _say(proc, "mode MANUAL")
+            assert wait_until(lambda: vs.control == "paused-by-operator", 10), "\n".join(out.lines[-20:])
+            assert vs.phase == "moving", vs.phase   # taken on its way
+            old = vs.target
+            x, y, _ = sitl.state().believed
+            there = (x + 12.0 * math.cos(math.atan2(old[1] - y, old[0] - x) + math.pi / 2),
+                     y + 12.0 * math.sin(math.atan2(old[1] - y, old[0] - x) + math.pi / 2))
+            _say(proc, "mode GUIDED")
+            assert out.wait_for("Mode GUIDED", 10), "\n".join(out.lines[-20:])
+            _say(proc, "guided {:.7f} {:.7f} 0".format(*latlon(np.array(there))))
+
+            def at_operators_point() -> bool:
+                rover = sitl.state()
+                return not rover.moving and math.dist(rover.believed[:2], there) < 0.05
+
+            assert wait_until(at_operators_point, 60), (sitl.state(), there, out.lines[-10:])
+            assert vs.control == "paused-by-operator"
+            sent, resent = svc.core.counters["command.target"], svc.core.counters["command.target_resent"]
+            steps = vs.steps
+            reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
+            assert reply["ok"], reply
+            assert wait_until(lambda: svc.core.counters["command.target"] > sent, 30), (vs.link, vs.phase)
+            assert svc.core.counters["command.target_resent"] == resent
+            assert math.dist(vs.target, there) == pytest.approx(field.step, abs=0.05), (vs.target, there, old)
+            assert wait_until(lambda: vs.steps >= steps + 2, 60), (vs.steps, steps)   # and the mission goes on
+    finally:
+        proc.stdin.close()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        pair.b.close()
+        pair.a.close()
 
 
 @pytest.mark.slow

@@ -534,3 +534,34 @@ def test_a_restart_after_a_target_whose_plan_was_not_yet_journaled_knows_it_as_i
         assert vs.report_gate is None
     finally:
         again.journal.close()
+
+
+def test_a_vehicle_handed_back_mid_move_is_planned_from_where_its_operator_left_it_also_after_a_restart(tmp_path):
+    """The operator takes the vehicle on its way to the service's target and drives it 10 m
+    elsewhere; the hand-back gives that move up (the target was planned from where the
+    vehicle was), as the journal read back after a restart does: no target re-sent, the next
+    plan starts where the operator left it; the restored state says what the live one says."""
+    rig = _driven(tmp_path)
+    vs = rig.core.vehicles[1]
+    assert vs.phase == "moving" and vs.target is not None
+    old = vs.target
+    rig.pos[1] = (old[0] + 10.0, old[1])   # the operator's MANUAL, then the vehicle driven by hand
+    _heard(rig, 1, MANUAL, True, seconds=1.0)
+    assert vs.control == "paused-by-operator", vs.control_reason
+    resent = rig.core.counters["command.target_resent"]
+    assert rig.core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]   # in MANUAL: GUIDED asked
+    assert (vs.control, vs.control_reason, vs.phase, vs.target) == ("service", "", "idle", None)
+    again = _restart(rig, tmp_path)
+    try:
+        restored = again.core.vehicles[1]
+        assert (restored.control, restored.control_reason, restored.phase, restored.target) == \
+            ("service", "", "idle", None)
+        _heard(again, 1, GUIDED, True, seconds=1.0)   # the resume's GUIDED shows: driven from where it is
+        assert restored.link == "ready" and restored.phase == "moving", (restored.link, restored.phase)
+        x, y = again.pos[1]
+        step = again.core.mission_model.step
+        assert abs(((restored.target[0] - x) ** 2 + (restored.target[1] - y) ** 2) ** 0.5 - step) < 1e-6
+        assert again.core.counters["command.target_resent"] == 0 and rig.core.counters["command.target_resent"] == \
+            resent
+    finally:
+        again.journal.close()
