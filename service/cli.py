@@ -29,6 +29,7 @@ from robustloc.service.daemon import Service
 from robustloc.service.export import Replayed, replay_journal, sigma_max
 from robustloc.service.journal import check_single_writer, open_existing
 from robustloc.service.recovery import journaled_estimator_config, past_heading_limit
+from robustloc.service.vehicles import Mission
 from robustloc.service.api import health_gist, health_text
 from robustloc.service.foxglove import FAN_CANDIDATES, add_foxglove_arguments, run_view, view_from_args
 from robustloc.service.foxglove import layout as foxglove_layout
@@ -147,7 +148,9 @@ def run_serve(args: argparse.Namespace) -> int:
         with svc:
             # the vehicles' camera frames, for the view only (the service's estimator never reads them)
             subs = [] if view is None else subscribe_view(view, svc.session, config.prefix, service=False, truth=False)
-            for line in override_warnings(svc.core.overridden, over, _file_keys(args.config), config.journal):
+            completed = svc.core.mission_reason if svc.core.mission == Mission.COMPLETED else None
+            for line in override_warnings(svc.core.overridden, over, _file_keys(args.config), config.journal,
+                                          completed=completed):
                 print(line, file=sys.stderr, flush=True)
             if svc.core.joined:
                 print(f"robustloc serve: warning: the journal {config.journal} holds the mission of vehicles "
@@ -238,11 +241,17 @@ def _file_keys(path: str | None) -> set[str]:
 
 
 def override_warnings(overridden: dict[str, tuple[str, str]], flags: dict[str, Any], file_keys: set[str],
-                      journal: str, command: str = "serve") -> list[str]:
+                      journal: str, command: str = "serve", completed: str | None = None) -> list[str]:
     """One warning line for each setting asked for by a flag or the --config file that the
     journal's recorded one overrides (``Recovery.overridden`` for ``serve`` resuming it,
-    ``Replayed.overridden`` for ``replay`` and ``export``, which rebuild the live run's graph)."""
+    ``Replayed.overridden`` for ``replay`` and ``export``, which rebuild the live run's graph).
+    ``completed``: the reason of the journal's completed mission, which ``serve`` does not
+    resume (nothing of it changes): one line says so first."""
     lines = []
+    if completed is not None:
+        lines.append(f"robustloc {command}: warning: the journal {journal} holds a completed mission ({completed}): "
+                     "no vehicle is commanded and its settings stay as recorded; a new --journal starts another "
+                     "mission")
     for key, (asked, recorded) in overridden.items():
         if key in flags:
             what = "--no-guard" if key == "guard" else f"--{key.replace('_', '-')} {asked}"
@@ -250,7 +259,9 @@ def override_warnings(overridden: dict[str, tuple[str, str]], flags: dict[str, A
             what = f"{key} = {asked} of --config"
         else:
             continue
-        if command == "serve":
+        if command == "serve" and completed is not None:
+            then = f"the completed mission keeps its recorded {key} {recorded} (to use it, start a new --journal)"
+        elif command == "serve":
             how = ("robustloc client config set changes it live" if key in RUNTIME_KEYS
                    else "to use it, start a new --journal")
             then = f"the mission resumes with its recorded {key} {recorded} ({how})"

@@ -191,6 +191,27 @@ def test_serve_on_a_journal_warns_for_each_flag_it_overrides_and_starts_with_the
     assert "stopped cleanly" in out
 
 
+def test_serve_on_a_completed_journal_says_it_is_completed_not_that_the_mission_resumes(demo_run, tmp_path):
+    """The demo's journal (its 25 steps done: completed), served again with another budget and
+    rule: one line says the mission is completed and nothing is commanded, and the flags'
+    lines name the completed mission's settings, not a resume nor a ``config set`` the
+    completed mission refuses."""
+    for f in (demo_run / "out").glob("journal.db*"):
+        (tmp_path / f.name).write_bytes(f.read_bytes())
+    code, line, out, err = serve_started_then_stopped("--vehicle", "1", "--journal", str(tmp_path / "journal.db"),
+                                                      "--max-steps", "200", "--criterion", "lookahead-d")
+    assert code == 0, err
+    warnings = [w for w in err.splitlines() if w.startswith("robustloc serve: warning:")]
+    assert len(warnings) == 3, err
+    assert "holds a completed mission (step budget met: 25 steps per vehicle)" in warnings[0], warnings
+    assert "no vehicle is commanded" in warnings[0] and "new --journal" in warnings[0]
+    budget, = (w for w in warnings if "--max-steps 200" in w)
+    rule, = (w for w in warnings if "--criterion lookahead-d" in w)
+    for w in (budget, rule):
+        assert "completed mission keeps its recorded" in w and "resumes" not in w and "config set" not in w, w
+    assert "recorded max_steps 25" in budget and "recorded criterion posterior-d" in rule
+
+
 def test_a_restarted_service_answers_estimate_and_plan_as_before_and_counts_the_journals_events(tmp_path):
     """A real service on a journal of 12 steps (real Zenoh, its own session and a client's):
     a get on ``estimate`` answers the restored estimate at once (before any new input) and
