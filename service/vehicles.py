@@ -835,8 +835,10 @@ class VehicleControl:
             if not (own and self.config.auto_resume_after_own_failsafe):
                 where = ("" if not back else " while the service was down" if vs.back_after_restart
                          else " while its link was lost")
-                reason = (f"left GUIDED/armed (mode {vs.mode}, armed {vs.armed}) without a command of the "
-                          "service" + where)
+                # into GUIDED from another mode (a ground station's "guided") is no leaving of it
+                entered = vs.mode == GUIDED and before is not None and before[0] != GUIDED
+                reason = (f"{'entered GUIDED' if entered else 'left GUIDED/armed'} (mode {vs.mode}, armed "
+                          f"{vs.armed}) without a command of the service" + where)
                 if not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times) and (
                         silent or vs.back_since is not None):
                     # what an autopilot's first heartbeat after its boot looks like (disarmed, its

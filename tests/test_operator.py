@@ -185,6 +185,49 @@ def test_a_pause_from_the_api_stops_all_commanding(tmp_path):
         pair.a.close()
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_an_operators_guided_after_a_stop_is_named_as_entered_and_a_start_leaves_the_vehicle_alone(tmp_path):
+    """A stop holds the rover (its own HOLD); MAVProxy's ``mode GUIDED`` then is a ground
+    station's: paused by its operator, the reason saying it entered GUIDED (it said "left
+    GUIDED/armed (mode 15, armed True)"), and a start leaves it in the operator's hands."""
+    port = free_port("udp")
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, journal=str(tmp_path / "j.db"))
+    sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=9, lockstep=False, udp=(f"udpout:127.0.0.1:{port}",)),
+                       session=pair.b)
+    proc, out = _mavproxy(tmp_path, port)
+    mission = keys.service_queryable("robustloc", "mission")
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs = svc.core.vehicles[1]
+            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: vs.steps >= 3, 30), "the mission did not start"
+            assert query_json(pair.b, mission, {"command": "stop"})["ok"]
+            assert wait_until(lambda: vs.mode == HOLD, 10), vs.mode   # its own HOLD shows
+            assert vs.control == "service"
+            _say(proc, "mode GUIDED")
+            assert wait_until(lambda: vs.control == "paused-by-operator", 10), "\n".join(out.lines[-20:])
+            assert vs.control_reason == "entered GUIDED (mode 15, armed True) without a command of the service", \
+                vs.control_reason
+            status = query_json(pair.b, mission, {"command": "start"})
+            assert status["ok"] and status["mission"]["paused_by_operator"] == {"1": vs.control_reason}
+            sent = _commands(svc)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 2.0:   # a start's commands would go at once: none to the operator's
+                assert _commands(svc) == sent and vs.control == "paused-by-operator"
+                assert sitl.state().mode == GUIDED
+                time.sleep(0.05)
+    finally:
+        proc.stdin.close()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        pair.b.close()
+        pair.a.close()
+
+
 def _finished(tmp_path: Path, on_complete: str, end: str):
     """A short mission ended by ``end`` ("complete", "stop"); the rover's state after it."""
     pair = open_zenoh_pair()

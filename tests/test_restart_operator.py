@@ -72,6 +72,9 @@ def test_a_change_made_while_the_service_was_down_is_the_operators(tmp_path, mod
         assert vs.control == "paused-by-operator", (vs.link, vs.control)
         assert f"(mode {mode}, armed {armed})" in vs.control_reason and "while the service was down" in \
             vs.control_reason, vs.control_reason
+        # GUIDED found after its own HOLD was entered by someone, not left
+        assert vs.control_reason.startswith("entered GUIDED" if (mode, stopped_by) == (GUIDED, "term") else
+                                            "left GUIDED/armed"), vs.control_reason
         assert again.out.sent == []   # no mode, no arm, no target, no request
         health = again.core.health(worker_alive=True)
         assert health["vehicles_paused_by_operator"] == [1]
