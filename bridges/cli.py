@@ -1,7 +1,9 @@
 """``robustloc bridge udp`` and ``robustloc bridge vision`` (thin over the bridge classes).
 
-Both run until SIGINT/SIGTERM (or ``--duration`` seconds), then print one JSON line with
-the bridge's counters on stdout.
+Both say on stderr what they bridge and where their Zenoh session listens and connects
+(nothing outside the process reaches one without endpoints: the line says so), run until
+SIGINT/SIGTERM (or ``--duration`` seconds), then print one JSON line with the bridge's
+counters on stdout.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -16,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 from robustloc.bridges import keys
 from robustloc.bridges.router import ENDPOINT_ROLES, UdpRouter
 from robustloc.bridges.signing import PayloadKeys
-from robustloc.bridges.zenoh_session import add_zenoh_arguments, open_session, settings_from_args
+from robustloc.bridges.zenoh_session import add_zenoh_arguments, describe, open_session, settings_from_args
 from robustloc.errors import ConfigError, InputError
 from robustloc.signals import restore_signals, stop_on_signals
 
@@ -84,10 +87,13 @@ def run_udp(args: argparse.Namespace, stop: threading.Event | None = None,
     keys.check_vehicle_id(args.vehicle, "--vehicle")
     if args.duration < 0:
         raise InputError("--duration must be >= 0 s")
-    with open_session(settings_from_args(args)) as session, \
+    settings = settings_from_args(args)
+    with open_session(settings) as session, \
             UdpRouter(session, args.vehicle, args.endpoint, prefix=args.prefix, endpoint_role=args.endpoint_role,
                       dialect=args.dialect) as router:
-        logger.info("bridge udp running: vehicle %d <-> %s", args.vehicle, args.endpoint)
+        _started(f"bridge udp: vehicle {args.vehicle} ({keys.mavlink_out(args.prefix, args.vehicle)}, "
+                 f"{keys.mavlink_in(args.prefix, args.vehicle)}) <-> {args.endpoint} "
+                 f"({'a vehicle' if args.endpoint_role == 'vehicle' else 'a ground station'} there)", describe(settings))
         if on_ready is not None:
             on_ready(router)
         _wait_for_stop(args.duration, stop)
@@ -111,14 +117,22 @@ def run_vision(args: argparse.Namespace, stop: threading.Event | None = None,
     settings = VisionSettings(threshold=args.threshold, min_area=args.min_area, sigma_px=args.sigma_px,
                               to_world=args.to_world, **largest)
     signer = PayloadKeys(args.bearing_key, (args.vehicle,)) if getattr(args, "bearing_key", None) else None
-    with open_session(settings_from_args(args)) as session, \
+    zenoh_settings = settings_from_args(args)
+    with open_session(zenoh_settings) as session, \
             VisionBridge(session, args.vehicle, args.prefix, settings, bearing_keys=signer) as bridge:
+        _started(f"bridge vision: vehicle {args.vehicle}, {keys.camera(args.prefix, args.vehicle)} -> "
+                 f"{keys.bearing(args.prefix, args.vehicle)}", describe(zenoh_settings))
         if on_ready is not None:
             on_ready(bridge)
         _wait_for_stop(args.duration, stop)
         counters = bridge.counters
     print(json.dumps({"bridge": "vision", "vehicle": args.vehicle, **counters}))
     return 0
+
+
+def _started(what: str, where: str) -> None:
+    """The bridge's start line, on stderr (stdout is its counters' JSON line at the end)."""
+    print(f"robustloc {what}; zenoh {where}; Ctrl-C to stop", file=sys.stderr, flush=True)
 
 
 def run(args: argparse.Namespace) -> int:

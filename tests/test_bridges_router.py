@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import threading
@@ -199,4 +200,23 @@ def test_cli_bridge_udp(mavlink2_env, capsys):
         runner.join(10)
         client.close()
     assert result.get("rc") == 0
-    assert '"bridge": "udp"' in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert json.loads(printed.out)["bridge"] == "udp"   # stdout: the counters' JSON line alone
+    # stderr: what it bridges and where its session listens, as serve and sim say it
+    assert printed.err == (f"robustloc bridge udp: vehicle 1 (robustloc/1/mavlink/out, robustloc/1/mavlink/in) <-> "
+                           f"udpout:127.0.0.1:{uport} (a ground station there); zenoh peer, listen "
+                           f"['tcp/127.0.0.1:{zport}'], connect []; Ctrl-C to stop\n"), printed.err
+
+
+def test_cli_bridge_without_zenoh_endpoints_says_nothing_can_reach_it(capsys):
+    """A bridge started with no Zenoh flag (a real session, scouting off) reaches nothing and
+    is reached by nothing: its start line says so, as serve's and sim's do."""
+    parser = argparse.ArgumentParser()
+    bridges_cli.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["bridge", "udp", "--vehicle", "1", "--endpoint", f"udpin:127.0.0.1:{free_port('udp')}",
+                              "--endpoint-role", "vehicle", "--duration", "0.1"])
+    assert args.func(args) == 0
+    printed = capsys.readouterr()
+    assert "(a vehicle there); zenoh peer, listen [], connect [] - nothing outside this process can reach it: " \
+           "give --zenoh-listen or --zenoh-connect" in printed.err, printed.err
+    assert json.loads(printed.out)["to_endpoint"] == 0
