@@ -46,6 +46,31 @@ def _say(proc: subprocess.Popen, line: str) -> None:
     proc.stdin.flush()
 
 
+def _beside_mavproxy(tmp_path: Path, seed: int, scenario: str = "paper-2016", params=()):
+    """A service (real Zenoh) driving the SITL rover (real time), MAVProxy on the rover's UDP
+    output: (sessions, the service's config, the rover, MAVProxy, its output lines)."""
+    port = free_port("udp")
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, scenario=scenario,
+                           journal=str(tmp_path / "j.db"))
+    sitl = SitlVehicle(PRESETS[scenario], SitlConfig(vehicle=1, seed=seed, lockstep=False,
+                                                     udp=(f"udpout:127.0.0.1:{port}",), params=params),
+                       session=pair.b)
+    proc, out = _mavproxy(tmp_path, port)
+    return pair, config, sitl, proc, out
+
+
+def _close(proc: subprocess.Popen, pair) -> None:
+    """MAVProxy's stdin closed (it quits), then both Zenoh sessions."""
+    proc.stdin.close()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    pair.b.close()
+    pair.a.close()
+
+
 def _commands(svc: Service) -> tuple[int, int, int, int]:
     c = svc.core.counters
     return c["command.set_mode"], c["command.arm"], c["command.target"], c["command.target_resent"]
@@ -55,12 +80,7 @@ def _commands(svc: Service) -> tuple[int, int, int, int]:
 @pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
 @pytest.mark.parametrize("operator", ["mode HOLD", "disarm", "mode MANUAL"])
 def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, operator):
-    port = free_port("udp")
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, journal=str(tmp_path / "j.db"))
-    sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=8, lockstep=False, udp=(f"udpout:127.0.0.1:{port}",)),
-                       session=pair.b)
-    proc, out = _mavproxy(tmp_path, port)
+    pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=8)
     try:
         with Service(config, session=pair.a) as svc, sitl:
             assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
@@ -92,13 +112,7 @@ def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, ope
             assert wait_until(lambda: svc.core.vehicles[1].steps >= steps + 3, 30)
             assert sitl.state().mode == GUIDED and sitl.state().armed
     finally:
-        proc.stdin.close()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        pair.b.close()
-        pair.a.close()
+        _close(proc, pair)
     with Journal(config.journal) as j:
         events = [e.payload for e in j.events(("control",))]
     # the hand-overs; beside them the link facts a restart needs: ready, ready again after the
@@ -113,14 +127,9 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
     """MAVProxy takes the rover on its way to the service's target (MANUAL), flies it 12 m
     elsewhere ("guided"), and the resume hands it back: the service gives the old move up
     and plans from the operator's point (one step away), not back to the old target."""
-    port = free_port("udp")
-    pair = open_zenoh_pair()
     field = PRESETS["field-100m"]
-    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, scenario="field-100m",
-                           journal=str(tmp_path / "j.db"))
-    sitl = SitlVehicle(field, SitlConfig(vehicle=1, seed=8, lockstep=False, udp=(f"udpout:127.0.0.1:{port}",),
-                                         params=(("WP_SPEED", 1.0),)), session=pair.b)   # 2 s a step
-    proc, out = _mavproxy(tmp_path, port)
+    pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=8, scenario="field-100m",
+                                                     params=(("WP_SPEED", 1.0),))   # 2 s a step
     try:
         with Service(config, session=pair.a) as svc, sitl:
             vs = svc.core.vehicles[1]
@@ -153,13 +162,7 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
             assert math.dist(vs.target, there) == pytest.approx(field.step, abs=0.05), (vs.target, there, old)
             assert wait_until(lambda: vs.steps >= steps + 2, 60), (vs.steps, steps)   # and the mission goes on
     finally:
-        proc.stdin.close()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        pair.b.close()
-        pair.a.close()
+        _close(proc, pair)
 
 
 @pytest.mark.slow
@@ -191,12 +194,7 @@ def test_an_operators_guided_after_a_stop_is_named_as_entered_and_a_start_leaves
     """A stop holds the rover (its own HOLD); MAVProxy's ``mode GUIDED`` then is a ground
     station's: paused by its operator, the reason saying it entered GUIDED (it said "left
     GUIDED/armed (mode 15, armed True)"), and a start leaves it in the operator's hands."""
-    port = free_port("udp")
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, journal=str(tmp_path / "j.db"))
-    sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=9, lockstep=False, udp=(f"udpout:127.0.0.1:{port}",)),
-                       session=pair.b)
-    proc, out = _mavproxy(tmp_path, port)
+    pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=9)
     mission = keys.service_queryable("robustloc", "mission")
     try:
         with Service(config, session=pair.a) as svc, sitl:
@@ -219,13 +217,7 @@ def test_an_operators_guided_after_a_stop_is_named_as_entered_and_a_start_leaves
                 assert sitl.state().mode == GUIDED
                 time.sleep(0.05)
     finally:
-        proc.stdin.close()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        pair.b.close()
-        pair.a.close()
+        _close(proc, pair)
 
 
 def _finished(tmp_path: Path, on_complete: str, end: str):
