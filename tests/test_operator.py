@@ -4,6 +4,7 @@ vehicle in when a mission ends (``on_complete``)."""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -11,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -23,6 +25,7 @@ from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
+from robustloc.sim.telemetry import latlon
 from test_sim_mavproxy import MAVPROXY, Lines
 
 PAPER = PRESETS["paper-2016"]
@@ -43,6 +46,31 @@ def _say(proc: subprocess.Popen, line: str) -> None:
     proc.stdin.flush()
 
 
+def _beside_mavproxy(tmp_path: Path, seed: int, scenario: str = "paper-2016", params=()):
+    """A service (real Zenoh) driving the SITL rover (real time), MAVProxy on the rover's UDP
+    output: (sessions, the service's config, the rover, MAVProxy, its output lines)."""
+    port = free_port("udp")
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, scenario=scenario,
+                           journal=str(tmp_path / "j.db"))
+    sitl = SitlVehicle(PRESETS[scenario], SitlConfig(vehicle=1, seed=seed, lockstep=False,
+                                                     udp=(f"udpout:127.0.0.1:{port}",), params=params),
+                       session=pair.b)
+    proc, out = _mavproxy(tmp_path, port)
+    return pair, config, sitl, proc, out
+
+
+def _close(proc: subprocess.Popen, pair) -> None:
+    """MAVProxy's stdin closed (it quits), then both Zenoh sessions."""
+    proc.stdin.close()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    pair.b.close()
+    pair.a.close()
+
+
 def _commands(svc: Service) -> tuple[int, int, int, int]:
     c = svc.core.counters
     return c["command.set_mode"], c["command.arm"], c["command.target"], c["command.target_resent"]
@@ -52,12 +80,7 @@ def _commands(svc: Service) -> tuple[int, int, int, int]:
 @pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
 @pytest.mark.parametrize("operator", ["mode HOLD", "disarm", "mode MANUAL"])
 def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, operator):
-    port = free_port("udp")
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, journal=str(tmp_path / "j.db"))
-    sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=8, lockstep=False, udp=(f"udpout:127.0.0.1:{port}",)),
-                       session=pair.b)
-    proc, out = _mavproxy(tmp_path, port)
+    pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=8)
     try:
         with Service(config, session=pair.a) as svc, sitl:
             assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
@@ -89,19 +112,57 @@ def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, ope
             assert wait_until(lambda: svc.core.vehicles[1].steps >= steps + 3, 30)
             assert sitl.state().mode == GUIDED and sitl.state().armed
     finally:
-        proc.stdin.close()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        pair.b.close()
-        pair.a.close()
+        _close(proc, pair)
     with Journal(config.journal) as j:
         events = [e.payload for e in j.events(("control",))]
     # the hand-overs; beside them the link facts a restart needs: ready, ready again after the
     # resume, and the on_complete HOLD at the service's stop
     assert [p["control"] for p in events if "link" not in p] == ["paused-by-operator", "service"]
     assert [p["link"] for p in events if "link" in p] == ["ready", "ready", "own-change"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_path):
+    """MAVProxy takes the rover on its way to the service's target (MANUAL), flies it 12 m
+    elsewhere ("guided"), and the resume hands it back: the service gives the old move up
+    and plans from the operator's point (one step away), not back to the old target."""
+    field = PRESETS["field-100m"]
+    pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=8, scenario="field-100m",
+                                                     params=(("WP_SPEED", 1.0),))   # 2 s a step
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs = svc.core.vehicles[1]
+            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: vs.steps >= 2 and vs.phase == "moving" and sitl.state().moving, 60), \
+                (vs.steps, vs.phase)
+            _say(proc, "mode MANUAL")
+            assert wait_until(lambda: vs.control == "paused-by-operator", 10), "\n".join(out.lines[-20:])
+            assert vs.phase == "moving", vs.phase   # taken on its way
+            old = vs.target
+            x, y, _ = sitl.state().believed
+            there = (x + 12.0 * math.cos(math.atan2(old[1] - y, old[0] - x) + math.pi / 2),
+                     y + 12.0 * math.sin(math.atan2(old[1] - y, old[0] - x) + math.pi / 2))
+            _say(proc, "mode GUIDED")
+            assert out.wait_for("Mode GUIDED", 10), "\n".join(out.lines[-20:])
+            _say(proc, "guided {:.7f} {:.7f} 0".format(*latlon(np.array(there))))
+
+            def at_operators_point() -> bool:
+                rover = sitl.state()
+                return not rover.moving and math.dist(rover.believed[:2], there) < 0.05
+
+            assert wait_until(at_operators_point, 60), (sitl.state(), there, out.lines[-10:])
+            assert vs.control == "paused-by-operator"
+            sent, resent = svc.core.counters["command.target"], svc.core.counters["command.target_resent"]
+            steps = vs.steps
+            reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
+            assert reply["ok"], reply
+            assert wait_until(lambda: svc.core.counters["command.target"] > sent, 30), (vs.link, vs.phase)
+            assert svc.core.counters["command.target_resent"] == resent
+            assert math.dist(vs.target, there) == pytest.approx(field.step, abs=0.05), (vs.target, there, old)
+            assert wait_until(lambda: vs.steps >= steps + 2, 60), (vs.steps, steps)   # and the mission goes on
+    finally:
+        _close(proc, pair)
 
 
 @pytest.mark.slow
@@ -125,6 +186,38 @@ def test_a_pause_from_the_api_stops_all_commanding(tmp_path):
     finally:
         pair.b.close()
         pair.a.close()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_an_operators_guided_after_a_stop_is_named_as_entered_and_a_start_leaves_the_vehicle_alone(tmp_path):
+    """A stop holds the rover (its own HOLD); MAVProxy's ``mode GUIDED`` then is a ground
+    station's: paused by its operator, the reason saying it entered GUIDED (it said "left
+    GUIDED/armed (mode 15, armed True)"), and a start leaves it in the operator's hands."""
+    pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=9)
+    mission = keys.service_queryable("robustloc", "mission")
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs = svc.core.vehicles[1]
+            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: vs.steps >= 3, 30), "the mission did not start"
+            assert query_json(pair.b, mission, {"command": "stop"})["ok"]
+            assert wait_until(lambda: vs.mode == HOLD, 10), vs.mode   # its own HOLD shows
+            assert vs.control == "service"
+            _say(proc, "mode GUIDED")
+            assert wait_until(lambda: vs.control == "paused-by-operator", 10), "\n".join(out.lines[-20:])
+            assert vs.control_reason == "entered GUIDED (mode 15, armed True) without a command of the service", \
+                vs.control_reason
+            status = query_json(pair.b, mission, {"command": "start"})
+            assert status["ok"] and status["mission"]["paused_by_operator"] == {"1": vs.control_reason}
+            sent = _commands(svc)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 2.0:   # a start's commands would go at once: none to the operator's
+                assert _commands(svc) == sent and vs.control == "paused-by-operator"
+                assert sitl.state().mode == GUIDED
+                time.sleep(0.05)
+    finally:
+        _close(proc, pair)
 
 
 def _finished(tmp_path: Path, on_complete: str, end: str):
