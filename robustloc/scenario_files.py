@@ -20,7 +20,7 @@ from robustloc.errors import ConfigError
 from robustloc.graphs.mission import MAX_BEARING_BOUND_DEG, MAX_HEADING_BOUND_DEG, MISSIONS, MissionModel
 
 #: a scenario file's keys that describe the truth (and the run length): never the service's
-TRUTH_KEYS = ("source", "start", "start_heading_deg", "steps", "vehicles")
+TRUTH_KEYS = ("source", "start", "start_heading_deg", "compass_bias_deg", "steps", "vehicles")
 
 
 #: m: a step, the scenario's and the service's ``step`` setting (1 mm .. 10 km; below 1 mm no
@@ -53,6 +53,7 @@ NUMERIC_KEYS: dict[str, tuple[float, bool, float, bool, str]] = {
     "outlier_rate": (0.0, True, 1.0, False, ""),
     "model_sigma": (0.0, True, MAX_COORDINATE_M, True, "m"),
     "start_heading_deg": (-360.0, True, 360.0, True, "deg"),
+    "compass_bias_deg": (-180.0, True, 180.0, True, "deg"),     # truth: the estimator never knows it
 }
 
 

@@ -9,6 +9,9 @@ Simulated robot (paper §3.3, DESIGN §3):
 - bearings: the SITL's goniometer (sim.sensors.Goniometer) with the scenario's bearing
   noise, ``m = wrap(atan2(s - u_true) + e)``, in the world frame, or in the body frame of
   the true heading for ``sensor_frame = "body"``; one at the start, one after each step;
+- a compass bias (the scenario's ``compass_bias_deg``, unmodelled: sim.sensors.Compass):
+  the robot steers by its compass, so its true heading is ``a_true - b``, its start pose
+  is given at the heading the compass reads, and a world-frame bearing is turned by it;
 - headings: the service's decision rule, ``graphs.policy.next_heading``, on the knowledge
   ``graphs.policy.knowledge_from_estimator`` reads off the estimator; an oracle strategy
   (:mod:`robustloc.sim.oracle`) plans on the truth instead (the true source, the true
@@ -52,7 +55,7 @@ from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_hea
 from robustloc.graphs.records import model_floors
 from robustloc.sim.oracle import info_bound, information_det, is_oracle, oracle_heading, oracle_horizon
 from robustloc.sim.scenarios import Scenario
-from robustloc.sim.sensors import Goniometer, fleet_seed, noise_streams
+from robustloc.sim.sensors import Compass, Goniometer, fleet_seed, noise_streams
 
 #: runs.csv columns, in order. Units: m, rad; ``crlb`` = sqrt(tr(J^-1)) m and ``info_bound`` =
 #: det(J)^(-1/4) m (sim.oracle.info_bound) of the known-position Fisher information J of the
@@ -298,14 +301,15 @@ def _simulate_run(spec: RunSpec) -> RunResult:
     th_true = list(scn.start_headings)
     motion, step, noise = scn.motion_noise, scn.step, scn.bearing_noise_model
     frame = scn.sensor_frame
-    gonio = [Goniometer(src, frame, st[1]) for st in streams]
+    compasses = [Compass(b) for b in scn.compass_biases]       # truth: the estimator never knows them
+    gonio = [Goniometer(src, frame, st[1], c) for st, c in zip(streams, compasses)]
     oracle = is_oracle(spec.strategy)
     rule = None if oracle else parse_rule(spec.strategy, guard=spec.guard, candidates=spec.candidates,
                                            horizon=spec.horizon)
     initial_range = [float(np.hypot(*(src - u))) for u in u_true]
     est = make_estimator(spec.estimator, EstimatorConfig(bearing_std=scn.bearing_std, motion=motion))
-    for v in ids:
-        est.add_vehicle(v, (u_true[v - 1][0], u_true[v - 1][1], th_true[v - 1]))
+    for v in ids:      # at the start heading its compass reads (its ATTITUDE, for the service)
+        est.add_vehicle(v, (u_true[v - 1][0], u_true[v - 1][1], compasses[v - 1].reads(th_true[v - 1])))
     crlb = CrlbAccumulator(src, scn.bearing_std)
     true_poses = {v: [(*u_true[v - 1], th_true[v - 1])] for v in ids}     # for graph_bound at the end
 
@@ -343,6 +347,7 @@ def _simulate_run(spec: RunSpec) -> RunResult:
         measured = []
         for i in range(n):        # every vehicle moves (its own motion draw), then takes its bearing
             r_true, a_true = motion.sample(streams[i][0], alpha[i], step)
+            a_true = compasses[i].steers(a_true)      # it steers by its compass
             u_true[i] = u_true[i] + r_true * np.array([math.cos(a_true), math.sin(a_true)])
             th_true[i] = a_true
             measured.append(bearing(i))

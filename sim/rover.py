@@ -12,6 +12,11 @@ so the true end of every leg depends only on the seed and the sequence of target
 arrival. Bearings (goniometer, optionally a camera frame) are taken at the true pose and
 go to the bearing, camera and truth sinks; the truth goes only to the truth sinks.
 
+The rover steers by its compass (:class:`~robustloc.sim.sensors.Compass`, the scenario's
+``compass_bias_deg``): a leg commanded along alpha truly goes along ``alpha - b`` plus its
+noise, and the believed heading (what ATTITUDE reports) is what the compass reads, so with a
+bias the belief is the truth turned by ``b`` about the start.
+
 No MAVLink here: :class:`robustloc.sim.protocol.Rover` adds ArduPilot's behaviour and
 decides when legs start and stop and when bearings are taken.
 """
@@ -31,7 +36,7 @@ import numpy as np
 from robustloc.errors import InputError
 from robustloc.graphs.models import BearingNoise, MotionNoise, wrap_angle
 from robustloc.sim.scenarios import Scenario
-from robustloc.sim.sensors import BearingReading, CameraSensor, Goniometer, fleet_seed, noise_streams
+from robustloc.sim.sensors import BearingReading, CameraSensor, Compass, Goniometer, fleet_seed, noise_streams
 
 logger = logging.getLogger(__name__)
 
@@ -110,11 +115,13 @@ class RoverMotion:
         # a fleet's vehicles draw independent noise (vehicle 1 the one-robot stream)
         self.seed_sequence = fleet_seed(self.seed, vehicle) if fleet else np.random.SeedSequence(self.seed)
         self._motion_rng, gonio_rng, camera_rng = noise_streams(self.seed_sequence)
-        self.goniometer = Goniometer(scenario.source, scenario.sensor_frame, gonio_rng)
+        #: the heading reference it steers by and its goniometer turns world-frame readings by
+        self.compass = Compass(scenario.compass_biases[0])
+        self.goniometer = Goniometer(scenario.source, scenario.sensor_frame, gonio_rng, self.compass)
         self.camera: CameraSensor | None = None
         if camera is not None:
             self.camera = CameraSensor(scenario.source, scenario.sensor_frame, camera_rng,
-                                       model=None if camera is True else camera)
+                                       model=None if camera is True else camera, compass=self.compass)
         self.bearing_sinks: list[Callable[[BearingReading], None]] = []
         self.camera_sinks: list[Callable[[BearingReading, bytes], None]] = []
         self.truth_sinks: list[Callable[[bytes], None]] = []
@@ -122,7 +129,7 @@ class RoverMotion:
 
         self.time_us = 0
         self.belief = scenario.start_array.copy()
-        self.belief_heading = wrap_angle(scenario.start_heading)
+        self.belief_heading = self.compass.reads(wrap_angle(scenario.start_heading))
         self.true_pos = scenario.start_array.copy()
         self.true_heading = wrap_angle(scenario.start_heading)
         self.velocity = np.zeros(2)
@@ -141,6 +148,7 @@ class RoverMotion:
         length = float(math.hypot(d[0], d[1]))
         heading = float(math.atan2(d[1], d[0])) if length > 0 else self.belief_heading
         true_len, true_heading = noise.sample(self._motion_rng, heading, length)  # always two draws
+        true_heading = self.compass.steers(true_heading)      # it steers by its compass
         true_end = self.true_pos + true_len * np.array([math.cos(true_heading), math.sin(true_heading)])
         duration_us = int(round(length / speed * 1e6)) if speed > 0 else 0
         self.legs_started += 1

@@ -12,6 +12,7 @@ TOML keys (all optional, defaults = paper-2016)::
     source = [0.0, 1.0]          # m, LOCAL_NED (north, east)          -- truth
     start = [0.0, 0.0]           # m                                   -- truth
     start_heading_deg = 0.0      #                                     -- truth
+    compass_bias_deg = 0.0       # fixed compass bias, unmodelled      -- truth
     steps = 120                  # run length
     step = 0.01                  # m per step                          -- mission model
     step_rel_bound = 0.01        # relative, bounded uniform
@@ -23,22 +24,29 @@ TOML keys (all optional, defaults = paper-2016)::
     model_sigma = 0.0            # sigma_f, model discrepancy of the implicit residual, m
     sensor_frame = "world"       # "world" (goniometer azimuth) or "body" (bearing in robot frame)
     vehicles = [                 # vehicles 2..N of a fleet (at most MAX_VEHICLES in all)  -- truth
-      {start = [1.0, 1.0], start_heading_deg = 180.0},   # start_heading_deg optional, 0
+      {start = [1.0, 1.0], start_heading_deg = 180.0, compass_bias_deg = -1.0},   # both optional, 0
     ]
 
 The numeric keys' ranges are ``robustloc.scenario_files.NUMERIC_KEYS`` (step in [0.001,
 10000] m as the service's step setting, step_rel_bound in [0, 1], heading_bound_deg in
 [0, 10] (the widest the first-order odometry model is consistent with), bearing_bound_deg in
 (0, 77.9] (a std of at most 45 deg), bearing_dof in (2, 1e6], outlier_rate in [0, 1),
-model_sigma in [0, 1e7] m, start_heading_deg in [-360, 360]); source and starts are within
+model_sigma in [0, 1e7] m, start_heading_deg in [-360, 360], compass_bias_deg in [-180, 180]);
+source and starts are within
 +-1e7 m (the service's bound on a vehicle's position), steps in 1..2^31 - 1 (its largest
 max_steps); a value outside is a ConfigError naming the key and the unit written. A scenario
 flown over MAVLink (demo, sim) must also keep float32 local positions fine enough for its
 arrival tolerance (:meth:`Scenario.check_mavlink`); a comparison (no MAVLink) only notes it.
 
 Vehicle 1 starts at ``start`` / ``start_heading_deg``; each entry of ``vehicles`` adds the
-next vehicle (2, 3, ...) with its own start (m, finite, off the source) and heading, so a
-file without ``vehicles`` is a one-robot scenario. ``robustloc sim
+next vehicle (2, 3, ...) with its own start (m, finite, off the source), heading and compass
+bias, so a file without ``vehicles`` is a one-robot scenario.
+
+``compass_bias_deg`` is vehicle 1's compass bias (each vehicle's entry has its own, default 0):
+a fixed angle, the same in every run, that the vehicle's heading reference reads above the
+true heading (deg, from +x toward +y). It is truth the estimator is never told (an
+unmodelled error): the vehicle steers by it and a world-frame goniometer turns its reading
+by it (:class:`robustloc.sim.sensors.Compass`; docs/science.md). ``robustloc sim
 --vehicle N`` starts at the N-th start (:meth:`Scenario.for_vehicle`); the comparison drives
 the fleet in lockstep rounds (``sim.compare_run``).
 
@@ -76,6 +84,8 @@ def _finite_pair(v) -> bool:
 
 #: what a position must be, for the error messages
 _PAIR_TEXT = f"two finite numbers within ±{number_text(MAX_COORDINATE_M)} m"
+#: what an entry of ``vehicles`` must be, for the error messages
+_VEHICLE_TABLE = "{start = [x, y], start_heading_deg = h, compass_bias_deg = b}"
 
 
 def _finite_number(v) -> bool:
@@ -84,21 +94,24 @@ def _finite_number(v) -> bool:
 
 @dataclass(frozen=True)
 class VehicleStart:
-    """Where one more vehicle of a fleet starts: ``start`` (m, world), ``start_heading_deg``."""
+    """Where one more vehicle of a fleet starts: ``start`` (m, world), ``start_heading_deg``,
+    and its compass's bias ``compass_bias_deg`` (truth, :class:`Scenario`)."""
 
     start: tuple[float, float]
     start_heading_deg: float = 0.0
+    compass_bias_deg: float = 0.0
 
 
 @dataclass(frozen=True)
 class Scenario(MissionModel):
     """A mission model plus the truth: ``source``, ``start`` (m, world), ``start_heading_deg``
-    of vehicle 1, ``vehicles`` (:class:`VehicleStart` of vehicles 2..N; empty: one robot)
-    and the run length ``steps``."""
+    and ``compass_bias_deg`` (deg, unmodelled: module docstring) of vehicle 1, ``vehicles``
+    (:class:`VehicleStart` of vehicles 2..N; empty: one robot) and the run length ``steps``."""
 
     source: tuple[float, float] = (0.0, 1.0)
     start: tuple[float, float] = (0.0, 0.0)
     start_heading_deg: float = 0.0
+    compass_bias_deg: float = 0.0
     steps: int = 120
     vehicles: tuple[VehicleStart, ...] = ()
 
@@ -122,28 +135,28 @@ class Scenario(MissionModel):
         """``vehicles`` as VehicleStart s (TOML tables or VehicleStart s), ConfigError otherwise."""
         where = f"scenario {self.name!r}: vehicles"
         if not isinstance(self.vehicles, (tuple, list)):
-            raise ConfigError(f"{where} must be a list of tables {{start = [x, y], start_heading_deg = h}}")
+            raise ConfigError(f"{where} must be a list of tables {_VEHICLE_TABLE}")
         if len(self.vehicles) > MAX_VEHICLES - 1:
             raise ConfigError(f"{where}: at most {MAX_VEHICLES} vehicles in all, got {len(self.vehicles) + 1}")
         out = []
         for n, v in enumerate(self.vehicles, start=2):
             if isinstance(v, dict):
-                unknown = sorted(set(v) - {"start", "start_heading_deg"})
+                unknown = sorted(set(v) - {"start", "start_heading_deg", "compass_bias_deg"})
                 if unknown:
                     raise ConfigError(f"{where}: vehicle {n}: unknown keys {', '.join(map(str, unknown))}")
                 if "start" not in v:
                     raise ConfigError(f"{where}: vehicle {n} needs a start = [x, y]")
-                v = VehicleStart(v["start"], v.get("start_heading_deg", 0.0))
+                v = VehicleStart(v["start"], v.get("start_heading_deg", 0.0), v.get("compass_bias_deg", 0.0))
             if not isinstance(v, VehicleStart):
-                raise ConfigError(f"{where}: vehicle {n} must be a table {{start = [x, y], start_heading_deg = h}}, "
-                                  f"got {v!r}")
+                raise ConfigError(f"{where}: vehicle {n} must be a table {_VEHICLE_TABLE}, got {v!r}")
             if not _finite_pair(v.start):
                 raise ConfigError(f"{where}: vehicle {n}: start must be {_PAIR_TEXT}, got {v.start!r}")
-            check_numeric_keys({"start_heading_deg": v.start_heading_deg}, f"{where}: vehicle {n}")
+            check_numeric_keys({"start_heading_deg": v.start_heading_deg, "compass_bias_deg": v.compass_bias_deg},
+                               f"{where}: vehicle {n}")
             start = (float(v.start[0]), float(v.start[1]))
             if math.dist(self.source, start) == 0.0:
                 raise ConfigError(f"{where}: vehicle {n}: start must differ from source")
-            out.append(VehicleStart(start, float(v.start_heading_deg)))
+            out.append(VehicleStart(start, float(v.start_heading_deg), float(v.compass_bias_deg)))
         return tuple(out)
 
     @property
@@ -152,15 +165,17 @@ class Scenario(MissionModel):
         return 1 + len(self.vehicles)
 
     def for_vehicle(self, vehicle: int) -> "Scenario":
-        """The scenario as vehicle ``vehicle`` (1..n_vehicles) sees it: its start and heading
-        as ``start`` / ``start_heading_deg`` (the SITL rover's), no other vehicles."""
+        """The scenario as vehicle ``vehicle`` (1..n_vehicles) sees it: its start, heading and
+        compass bias as ``start`` / ``start_heading_deg`` / ``compass_bias_deg`` (the SITL
+        rover's), no other vehicles."""
         if isinstance(vehicle, bool) or not isinstance(vehicle, int) or not 1 <= vehicle <= self.n_vehicles:
             raise ConfigError(f"scenario {self.name!r} has {self.n_vehicles} vehicle(s): no vehicle {vehicle!r} "
                               "(add its start to the scenario's vehicles list)")
         if vehicle == 1:
             return replace(self, vehicles=())
         v = self.vehicles[vehicle - 2]
-        return replace(self, start=v.start, start_heading_deg=v.start_heading_deg, vehicles=())
+        return replace(self, start=v.start, start_heading_deg=v.start_heading_deg,
+                       compass_bias_deg=v.compass_bias_deg, vehicles=())
 
     @property
     def starts(self) -> np.ndarray:
@@ -175,6 +190,11 @@ class Scenario(MissionModel):
     @property
     def start_heading(self) -> float:
         return math.radians(self.start_heading_deg)
+
+    @property
+    def compass_biases(self) -> tuple[float, ...]:
+        """Compass biases of vehicles 1..n_vehicles, rad (truth, unmodelled)."""
+        return tuple(math.radians(b) for b in (self.compass_bias_deg, *(v.compass_bias_deg for v in self.vehicles)))
 
     @property
     def start_ranges(self) -> np.ndarray:

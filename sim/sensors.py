@@ -11,6 +11,13 @@ the model's ``sigma`` (b / sqrt(3) for the paper's). In ``body`` frame the robot
 heading is subtracted: ``m = atan2(s - u) - theta + e``. It is the one goniometer of
 sim/: the SITL rover and the comparison's runner both measure with it.
 
+The :class:`Compass` is the vehicle's heading reference, with the scenario's fixed,
+unmodelled bias ``b`` (``compass_bias_deg``; the estimator is never told): it reads
+``theta + b``, the rover steers by it (commanded alpha: true heading ``alpha - b``, so the
+dead-reckoned path is the true one turned by ``b`` about the start), and a world-frame
+goniometer turns its body-frame reading by it (``m = atan2(s - u) + b + e``). A body-frame
+bearing is unbiased; it meets the bias through the heading the estimator gives its pose.
+
 Every draw comes from the generator handed in, one draw per reading, so a seeded run
 is reproducible whatever the wall-clock timing.
 """
@@ -34,6 +41,25 @@ from robustloc.sim.render import render_frame
 logger = logging.getLogger(__name__)
 
 FRAMES = ("world", "body")
+
+
+@dataclass(frozen=True)
+class Compass:
+    """A vehicle's heading reference: it reads the true heading plus ``bias`` (rad, fixed for
+    the run; truth, the estimator never knows it). Bias 0 (the default) leaves every angle
+    as it is, bit for bit."""
+
+    bias: float = 0.0
+
+    def reads(self, true_heading: float) -> float:
+        """The heading the compass shows at ``true_heading`` (rad): ``wrap(theta + b)``."""
+        return wrap_angle(true_heading + self.bias) if self.bias else true_heading
+
+    def steers(self, heading: float) -> float:
+        """The true heading (rad) at which the compass reads ``heading``: where a vehicle that
+        steers by it to ``heading`` goes, ``wrap(heading - b)``."""
+        return wrap_angle(heading - self.bias) if self.bias else heading
+
 
 @dataclass(frozen=True)
 class BearingReading(Bearing):
@@ -78,14 +104,17 @@ class Goniometer:
 
     ``source``: true source position (m, world); ``frame``: ``"world"`` (azimuth) or
     ``"body"`` (bearing relative to the robot's heading); ``rng``: the only source of
-    randomness (:meth:`BearingNoise.sample` draws per reading).
+    randomness (:meth:`BearingNoise.sample` draws per reading); ``compass``: the vehicle's
+    heading reference, by which a world-frame reading is turned from the body frame (its
+    bias is in the reading, not in ``true_azimuth``).
     """
 
-    def __init__(self, source, frame: str, rng: np.random.Generator) -> None:
+    def __init__(self, source, frame: str, rng: np.random.Generator, compass: Compass = Compass()) -> None:
         if frame not in FRAMES:
             raise InputError(f"goniometer frame must be one of {FRAMES}, got {frame!r}")
         self.source = np.asarray(source, dtype=float)
         self.frame = frame
+        self.compass = compass
         self._rng = rng
         self._seq = 0
 
@@ -100,8 +129,10 @@ class Goniometer:
             raise InputError(f"goniometer noise must be a BearingNoise, got {noise!r}")
         truth = self.true_bearing(position, heading)
         err = noise.sample(self._rng)
+        # world frame: the body-frame angle (truth - heading) turned by the compass's heading
+        shown = truth if self.frame == "body" else self.compass.reads(truth)
         # the wire demands sigma > 0: an error-free sensor (bound 0) reports a tiny sigma
-        reading = BearingReading(vehicle=vehicle, time=float(time), azimuth=wrap_angle(truth + err),
+        reading = BearingReading(vehicle=vehicle, time=float(time), azimuth=wrap_angle(shown + err),
                                  frame=self.frame, sigma=max(noise.std, MIN_SIGMA), true_azimuth=truth,
                                  seq=self._seq)
         self._seq += 1
@@ -116,12 +147,14 @@ class CameraSensor:
     frame: ``body`` (azimuth 0 = the robot's heading) or ``world`` (a north-up
     panorama). ``model``: a camera model of :mod:`robustloc.bridges.camera`
     (``Equirectangular360()`` by default). The header's ``heading`` is the robot's
-    believed heading (what it would report), rad, world frame.
+    believed heading (what it would report), rad, world frame. ``compass``: as the
+    :class:`Goniometer`'s (a north-up panorama is turned by its heading).
     """
 
-    def __init__(self, source, frame: str, rng: np.random.Generator, model: Any = None) -> None:
+    def __init__(self, source, frame: str, rng: np.random.Generator, model: Any = None,
+                 compass: Compass = Compass()) -> None:
         self.model = model if model is not None else Equirectangular360()
-        self._gonio = Goniometer(source, frame, rng)
+        self._gonio = Goniometer(source, frame, rng, compass)
         self._rng = rng
 
     def capture(self, vehicle: int, time: float, position, heading: float, noise: BearingNoise,
