@@ -52,8 +52,10 @@ from robustloc.sim.compare import (
     named_strategies,
     stale_outputs,
 )
-from robustloc.sim.report import ALPHA, AWARE_FAMILIES, REFERENCE, runs_text, too_few_runs
+from robustloc.sim.report import (ALPHA, AWARE_FAMILIES, REFERENCE, THIRTY_PERCENT, runs_text, thirty_percent_claim,
+                                  too_few_runs)
 from robustloc.sim.scenarios import Scenario, check_folder_name, load_scenario
+from robustloc.sim.stats import min_runs_for_significance
 from robustloc.sim.strategies import family, parse_strategies
 
 #: keys of a grid file
@@ -174,10 +176,10 @@ def _cell(summary: dict, name: str, baseline: str | None) -> dict:
     p = e.get("paired", {}).get(last)
     cell = {"median_error": e["median_error"][last], "divergent_runs": e["divergent_runs"], "nees": e["nees"],
             "ratio": None, "ratio_ci": [None, None], "verdict": "baseline" if name == baseline else "unpaired",
-            "win_rate": None}
+            "win_rate": None, "wilcoxon_p_holm": None}
     if p is not None:
         cell.update(ratio=p["median_ratio"], ratio_ci=p["median_ratio_ci"], verdict=p["verdict"],
-                    win_rate=p["win_rate"])
+                    win_rate=p["win_rate"], wilcoxon_p_holm=p["wilcoxon_p_holm"])
     for oracle, gaps in summary.get("oracles", {}).items():
         gap = gaps["error"].get(name, {}).get(last)
         if gap is not None:
@@ -185,12 +187,23 @@ def _cell(summary: dict, name: str, baseline: str | None) -> dict:
     return cell
 
 
-def grid_claims(table: dict, baseline: str | None, runs: int | None = None) -> dict:
+def _paired(cell: dict) -> dict:
+    """A cell's paired statistics as :func:`robustloc.sim.report.thirty_percent_claim` reads them."""
+    return {"median_ratio": cell["ratio"], "median_ratio_ci": cell["ratio_ci"], "verdict": cell["verdict"],
+            "wilcoxon_p_holm": cell["wilcoxon_p_holm"]}
+
+
+def grid_claims(table: dict, baseline: str | None, runs: int) -> dict:
     """Per scenario, the best uncertainty-aware rule (fewest divergent runs, then the smallest
-    ratio), whether it is significantly worse than the baseline, and whether it is >= 30 %
-    better wherever the oracle is (upper end of the ratio CI at or below 0.70). ``why`` (None
-    when testable): why ``runs`` runs cannot make any of these verdicts significant
-    (:func:`robustloc.sim.report.too_few_runs`, Holm over the strategies paired)."""
+    ratio) and whether it is significantly worse than the baseline; and, where the oracle is
+    >= 30 % better (upper end of its ratio CI at or below 0.70, from
+    :func:`~robustloc.sim.stats.min_runs_for_significance` runs), ``thirty_percent``: whether an
+    uncertainty-aware rule is too, by the comparison's own rule
+    (:func:`robustloc.sim.report.thirty_percent_claim`: a divergent run refutes a rule at any
+    number of runs), its "holds" / "does not hold" / "not significant" / "not testable" in
+    ``best_30_where_oracle_30`` as True / False / None. ``why`` (None when testable): why
+    ``runs`` runs cannot make a verdict significant (:func:`robustloc.sim.report.too_few_runs`,
+    Holm over the strategies paired)."""
     out = {}
     for scn, cells in table.items():
         aware = {s: c for s, c in cells.items() if family(s) in AWARE_FAMILIES and c["ratio"] is not None}
@@ -202,15 +215,19 @@ def grid_claims(table: dict, baseline: str | None, runs: int | None = None) -> d
         # the oracle of the rules' own horizon when it ran, else the first one
         oracle = cells[min(oracles, key=lambda s: s != "oracle-d")] if oracles else None
         paired = sum(1 for c in cells.values() if c["ratio"] is not None)
+        why = too_few_runs(runs, paired, ALPHA)
         entry = {"best": best, "ratio": b["ratio"], "ratio_ci": b["ratio_ci"], "verdict": b["verdict"],
-                 "not_worse": b["verdict"] != "higher",
-                 "why": None if runs is None else too_few_runs(runs, paired, ALPHA)}
+                 "not_worse": b["verdict"] != "higher", "why": why}
         if oracle is not None:
-            oracle_30 = oracle["ratio_ci"][1] is not None and oracle["ratio_ci"][1] <= 0.70
-            best_30 = b["ratio_ci"][1] is not None and b["ratio_ci"][1] <= 0.70 and b["verdict"] == "lower"
+            # a CI of a median is one from 6 runs (at 5 %): below, it cannot show the oracle's gain
+            oracle_30 = (oracle["ratio_ci"][1] is not None and oracle["ratio_ci"][1] <= THIRTY_PERCENT
+                         and runs >= min_runs_for_significance(ALPHA))
             entry.update(oracle=min(oracles, key=lambda s: s != "oracle-d"), oracle_ratio=oracle["ratio"],
-                         oracle_30_percent=oracle_30,
-                         best_30_where_oracle_30=(best_30 if oracle_30 else None))
+                         oracle_30_percent=oracle_30, best_30_where_oracle_30=None)
+            if oracle_30:
+                claim = thirty_percent_claim({s: (_paired(c), c["divergent_runs"]) for s, c in aware.items()},
+                                             ALPHA, runs, why)
+                entry.update(thirty_percent=claim, best_30_where_oracle_30=claim["holds"])
         out[scn] = entry
     return out
 
@@ -256,13 +273,15 @@ def grid_markdown(result: dict, command: str) -> str:
                        f"**{'holds' if c['not_worse'] else 'does not hold'}**"))
             if "oracle_ratio" in c:
                 text += f"; {c['oracle']} ratio {_f(c['oracle_ratio'])}"
-                if c.get("why"):
-                    text += ", the ≥ 30 % claim not testable either"
-                elif c["best_30_where_oracle_30"] is None:
-                    text += " (the oracle is not shown ≥ 30 % better here: its ratio CI reaches above 0.70)"
+                claim = c.get("thirty_percent")
+                if claim is None:
+                    text += (", the ≥ 30 % claim not testable either" if c.get("why") else
+                             " (the oracle is not shown ≥ 30 % better here: its ratio CI reaches above 0.70)")
                 else:
-                    text += (f", the oracle is ≥ 30 % better and the best rule is too: "
-                             f"**{'holds' if c['best_30_where_oracle_30'] else 'does not hold'}**")
+                    who = f" ({', '.join(claim['passing'])})" if claim["passing"] else ""
+                    reason = f" ({claim['why']})" if claim.get("why") and claim["result"] != "holds" else ""
+                    text += (f", the oracle is ≥ 30 % better and an uncertainty-aware rule is too: "
+                             f"**{claim['result']}**{who}{reason}")
             lines.append(text + ".")
     lines.append("")
     return "\n".join(lines)

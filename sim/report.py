@@ -476,33 +476,43 @@ def claims(summary: dict) -> dict:
         out["best_30_percent_lower"] = _untestable(error_why, best=None, test=CLAIM_TESTS["30"])
     aware = [(s, p) for s, p in aware if p is not None and p["median_ratio"] is not None]
     if aware:
-        rules = {s: _thirty_percent_rule(p, per[s]["divergent_runs"], summary["alpha"], summary["runs"],
-                                         error_why is None)
-                 for s, p in aware}
-        passing = sorted((s for s in rules if rules[s]["result"] == "passes"), key=lambda s: rules[s]["median_ratio"])
-        open_ = [s for s in rules if rules[s]["result"] in ("undecided", "not testable")]
-        # the rule whose numbers the claim's line shows: the passing one with the smallest ratio, else
-        # the undecided (else refuted, or not testable) one with the fewest divergent runs, then the
-        # smallest ratio
-        shown = passing or open_ or list(rules)
-        best = min(shown, key=lambda s: (rules[s]["divergent_runs"], rules[s]["median_ratio"]))
-        x = rules[best]
-        numbers = {"best": best, "median_ratio": x["median_ratio"], "median_ratio_ci": x["median_ratio_ci"],
-                   "wilcoxon_p_holm": x["wilcoxon_p_holm"], "divergent_runs": x["divergent_runs"],
-                   "passing": passing, "rules": rules, "test": CLAIM_TESTS["30"]}
-        def reasons(names):
-            return "; ".join(f"{s}: {rules[s]['why']}" for s in names)
-        refuted = [s for s in rules if rules[s]["result"] == "refuted"]
-        refuted_by = None if open_ or passing else f"every uncertainty-aware rule is refuted: {reasons(rules)}"
-        if error_why is not None and refuted_by is None:
-            # no rule can pass with these runs, and not every rule is refuted (which needs no test)
-            out["best_30_percent_lower"] = _untestable(
-                error_why + (f"; refuted whatever the runs: {reasons(refuted)}; not refuted: {', '.join(open_)}"
-                             if refuted else ""), **numbers)
-        else:
-            why = f"no uncertainty-aware rule passes, and {reasons(open_)}" if open_ else ""
-            out["best_30_percent_lower"] = numbers | _judged(bool(passing), refuted_by is not None, why, refuted_by)
+        out["best_30_percent_lower"] = thirty_percent_claim({s: (p, per[s]["divergent_runs"]) for s, p in aware},
+                                                            summary["alpha"], summary["runs"], error_why)
     return out
+
+
+def thirty_percent_claim(aware: dict, alpha: float, runs: int, untestable: str | None) -> dict:
+    """The "30 % lower" claim over the uncertainty-aware rules ``aware`` (name -> (its paired
+    statistics against the baseline at the last checkpoint, its divergent runs)), each judged
+    by :func:`_thirty_percent_rule`: "holds" when any rule passes, "does not hold" when every
+    rule is refuted (a divergent run refutes its rule at any number of runs), else "not
+    significant"; ``untestable`` (why ``runs`` runs cannot make a rule pass, or None): then
+    "not testable" unless every rule is refuted. The one rule of the comparison's claim
+    (:func:`claims`) and the grid's (``sim.grid.grid_claims``)."""
+    rules = {s: _thirty_percent_rule(p, divergent, alpha, runs, untestable is None)
+             for s, (p, divergent) in aware.items()}
+    passing = sorted((s for s in rules if rules[s]["result"] == "passes"), key=lambda s: rules[s]["median_ratio"])
+    open_ = [s for s in rules if rules[s]["result"] in ("undecided", "not testable")]
+    # the rule whose numbers the claim's line shows: the passing one with the smallest ratio, else
+    # the undecided (else refuted, or not testable) one with the fewest divergent runs, then the
+    # smallest ratio
+    shown = passing or open_ or list(rules)
+    best = min(shown, key=lambda s: (rules[s]["divergent_runs"], rules[s]["median_ratio"]))
+    x = rules[best]
+    numbers = {"best": best, "median_ratio": x["median_ratio"], "median_ratio_ci": x["median_ratio_ci"],
+               "wilcoxon_p_holm": x["wilcoxon_p_holm"], "divergent_runs": x["divergent_runs"],
+               "passing": passing, "rules": rules, "test": CLAIM_TESTS["30"]}
+    def reasons(names):
+        return "; ".join(f"{s}: {rules[s]['why']}" for s in names)
+    refuted = [s for s in rules if rules[s]["result"] == "refuted"]
+    refuted_by = None if open_ or passing else f"every uncertainty-aware rule is refuted: {reasons(rules)}"
+    if untestable is not None and refuted_by is None:
+        # no rule can pass with these runs, and not every rule is refuted (which needs no test)
+        return _untestable(
+            untestable + (f"; refuted whatever the runs: {reasons(refuted)}; not refuted: {', '.join(open_)}"
+                          if refuted else ""), **numbers)
+    why = f"no uncertainty-aware rule passes, and {reasons(open_)}" if open_ else ""
+    return numbers | _judged(bool(passing), refuted_by is not None, why, refuted_by)
 
 
 # ----------------------------------------------------------------------------------------------

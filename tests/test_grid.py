@@ -238,3 +238,68 @@ def test_a_scenario_named_like_an_output_file_is_refused_before_any_run(tmp_path
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "one of the comparison's own output files" in err, err
     assert not out.exists()
+
+
+def _oracle_summary(ratios: dict, runs: int, divergent: dict, seed: int = 0) -> dict:
+    """A one-checkpoint summary of synthetic errors: identification-d lognormal, each rule =
+    that x ``ratios[rule]`` (a median ratio, lognormal sigma 0.1), oracle-d 0.4 x; the rules'
+    divergent runs ``divergent``."""
+    import numpy as np
+
+    from robustloc.sim.report import paired_block
+    from robustloc.sim.strategies import family
+
+    rng = np.random.default_rng(seed)
+    base = rng.lognormal(math.log(0.018), 0.5, (runs, 1))
+    ratios = ratios | {"oracle-d": 0.4}
+    data = {"identification-d": {"error": base}} | {
+        s: {"error": base * rng.lognormal(math.log(r), 0.1, (runs, 1))} for s, r in ratios.items()}
+    block = paired_block(data, tuple(data), "identification-d", (1,), np.random.default_rng(seed + 1))
+    per = {s: {"family": family(s), "median_error": {"1": float(np.median(d["error"]))}, "nees": 2.0,
+               "divergent_runs": divergent.get(s, 0), "final_distance_ratio": 0.9, "final_distance_ci": [0.85, 0.95]}
+           | ({"paired": block[s]} if s in block else {}) for s, d in data.items()}
+    return {"checkpoints": ["1"], "initial_range": 1.0, "baseline": "identification-d", "strategies": per,
+            "runs": runs, "steps": 120, "step": 0.01, "path_length": 1.2, "alpha": 0.05}
+
+
+@pytest.mark.parametrize("ratios, runs, divergent, result", [
+    ({"expected-d": 0.5}, 30, {}, "holds"),
+    # 30 % better by its CI, but a divergent run: refuted (the grid used to say "holds")
+    ({"expected-d": 0.5}, 30, {"expected-d": 1}, "does not hold"),
+    ({"expected-d": 0.5, "posterior-d": 0.5}, 30, {"expected-d": 1}, "holds"),
+    # 6 runs: too few for a Holm-adjusted p < 0.05 over three strategies, yet a divergent run
+    # in every rule refutes the claim (the grid used to say "not testable")
+    ({"expected-d": 0.5, "posterior-d": 0.5}, 6, {"expected-d": 1, "posterior-d": 2}, "does not hold"),
+    ({"expected-d": 0.5, "posterior-d": 0.5}, 6, {"expected-d": 1}, "not testable"),
+])
+def test_the_grids_30_percent_claim_is_the_comparisons_rule(ratios, runs, divergent, result):
+    """Where the oracle is >= 30 % better, the grid judges "an uncertainty-aware rule is too" by
+    the comparison's own rule (sim.report.thirty_percent_claim): same verdict as summary.json's
+    claim on the same numbers, a divergent run refuting its rule at any number of runs."""
+    from robustloc.sim.grid import _cell, grid_claims, grid_markdown
+    from robustloc.sim.report import claims
+
+    summary = _oracle_summary(ratios, runs, divergent)
+    names = list(summary["strategies"])
+    table = {"synthetic": {s: _cell(summary, s, "identification-d") for s in names}}
+    c = grid_claims(table, "identification-d", runs)["synthetic"]
+    assert c["oracle_30_percent"] is True and c["oracle_ratio"] < 0.70
+    assert c["thirty_percent"]["result"] == result == claims(summary)["best_30_percent_lower"]["result"]
+    assert c["best_30_where_oracle_30"] is {"holds": True, "does not hold": False}.get(result)
+    md = grid_markdown({"strategies": names, "baseline": "identification-d", "runs": runs, "seed": 0,
+                        "estimator": "graph", "guard": True, "candidates": 360, "table": table,
+                        "claims": {"synthetic": c}}, "robustloc compare --grid g.toml")
+    line = next(ln for ln in md.splitlines() if ln.startswith("- synthetic:"))
+    assert f"an uncertainty-aware rule is too: **{result}**" in line
+    if result == "does not hold":
+        assert "divergent run(s)" in line
+
+
+def test_the_grid_does_not_take_the_oracles_gain_from_fewer_than_6_runs():
+    from robustloc.sim.grid import _cell, grid_claims
+
+    summary = _oracle_summary({"expected-d": 0.5}, 5, {"expected-d": 1})
+    table = {"synthetic": {s: _cell(summary, s, "identification-d") for s in summary["strategies"]}}
+    c = grid_claims(table, "identification-d", 5)["synthetic"]
+    assert c["oracle_30_percent"] is False and "thirty_percent" not in c and c["best_30_where_oracle_30"] is None
+    assert c["why"].startswith("5 runs, fewer than")
