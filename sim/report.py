@@ -220,6 +220,9 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         "load_average_1min_at_end": round(os.getloadavg()[0], 2),
         "strategies": per,
     }
+    biases = [scn.compass_bias_deg] + [v.compass_bias_deg for v in scn.vehicles]
+    if any(biases):          # the unmodelled truth the runs were driven with (deg, vehicle 1 first)
+        summary["compass_bias_deg"] = biases
     if baseline != REFERENCE and REFERENCE in data:
         summary["paired_identification_d"] = paired_block(data, config.strategies, REFERENCE, cps[-1:], rng)
     others = [s for s in config.strategies if family(s) != "oracle"]
@@ -594,6 +597,16 @@ def _fleet_text(vehicles: int) -> str:
             "vehicle's path in paths.csv; initial range: the vehicles' mean). ")
 
 
+def _compass_text(biases) -> str:
+    """summary.md's words on an unmodelled compass bias ("" without one)."""
+    if not biases:
+        return ""
+    each = ", ".join(f"{b:g}°" for b in biases)
+    whose = "vehicle 1" if len(biases) == 1 else f"vehicles 1..{len(biases)}"
+    return (f"Unmodelled compass bias ({whose}): {each}, the same in every run and never told to the estimator "
+            "(docs/science.md, an unmodelled compass bias). ")
+
+
 def _no_verdict_possible(runs: int, comparisons: int, alpha: float) -> list[str]:
     """summary.md's warning (lines) that no paired verdict can be significant with ``runs``
     runs and Holm over ``comparisons`` strategies; [] when one can."""
@@ -647,7 +660,8 @@ def markdown(summary: dict, command: str) -> str:
     bound_tag = "" if summary.get("crlb_kind") == "bound" else " (Gaussian-equivalent, not a bound)"
     lines = [f"# Criterion comparison — {summary['scenario']}, {summary['estimator']} estimator", "",
              f"Command: `{command}`", "",
-             (f"{_fleet_text(summary.get('vehicles', 1))}{runs_text(summary['runs'])} x {summary['steps']} steps per "
+             (f"{_fleet_text(summary.get('vehicles', 1))}{_compass_text(summary.get('compass_bias_deg'))}"
+              f"{runs_text(summary['runs'])} x {summary['steps']} steps per "
               f"strategy, seed {summary['seed']}, "
               f"trap guard {'on' if summary['guard'] else 'off'} for the uncertainty/posterior/lookahead families "
               f"(identification-*, paper-uncertainty-d, expected-* and adaptive-* are never guarded), "

@@ -156,3 +156,18 @@ def test_the_sitl_over_mavlink_reports_the_compass_and_drives_turned(sitl_factor
         true_az = azimuth(np.array(QUIET.source), np.array([rec["x"], rec["y"]]))
         assert reading.true_azimuth == pytest.approx(true_az, abs=1e-12)
         assert wrap_angle(reading.azimuth - true_az) == pytest.approx(b, abs=1e-5)
+
+
+def test_a_comparison_with_a_bias_says_so_and_one_without_is_unchanged(tmp_path):
+    from robustloc.sim.compare import compare
+
+    biased = compare(PAPER.with_(name="biased", compass_bias_deg=2.0), runs=2, steps=3,
+                     strategies="identification-d", out=tmp_path / "b", figures=False)
+    assert biased.summary["compass_bias_deg"] == [2.0]
+    assert "Unmodelled compass bias (vehicle 1): 2°" in (tmp_path / "b" / "summary.md").read_text()
+    plain = compare(PAPER, runs=2, steps=3, strategies="identification-d", out=tmp_path / "p", figures=False)
+    assert "compass_bias_deg" not in json.loads((tmp_path / "p" / "summary.json").read_text())
+    assert "compass" not in (tmp_path / "p" / "summary.md").read_text()
+    # the truth differs, so the runs do: the bias reached the runs
+    assert biased.summary["strategies"]["identification-d"]["median_error"] != \
+        plain.summary["strategies"]["identification-d"]["median_error"]
