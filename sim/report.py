@@ -21,7 +21,7 @@ headings in rad):
   :func:`robustloc.sim.stats.nees_test`), runtime per run, steps to reach 5 % and 2 % of the initial
   range; ``paired``: per checkpoint, the statistics of the per-run error against the
   baseline's in the same run (:func:`robustloc.sim.stats.paired_comparison`: median ratio,
-  median difference, win rate with paired bootstrap CIs, Wilcoxon signed-rank p, its Holm
+  median difference with paired bootstrap CIs, win rate with its exact CI, Wilcoxon signed-rank p, its Holm
   adjustment over the strategies, and the verdict); and the paper's qualitative claims
   checked on those numbers (:func:`claims`), each only where the run can refute it (enough
   runs for a test at 5 % after Holm's adjustment, a path long enough to tell a circle from a
@@ -693,7 +693,8 @@ def markdown(summary: dict, command: str) -> str:
                   (f"Each run gives a pair (strategy, {baseline}) under the same noise. Ratio = the per-run error "
                    f"ratio e / e({baseline}) (a run without an estimate has an infinite error); its median over "
                    "runs with a paired bootstrap 95 % CI (runs resampled as pairs). Difference = e − e(baseline), m. "
-                   "Win = fraction of runs with the smaller error (ties half). p = two-sided Wilcoxon signed-rank "
+                   "Win = fraction of runs with the smaller error (ties half), with the exact (Clopper–Pearson) 95 % CI "
+                   "of the wins among the runs that are not ties. p = two-sided Wilcoxon signed-rank "
                    f"test of the log ratios, Holm-adjusted over the {len(paired)} strategies at each checkpoint. "
                    f"Verdict: **lower** / **higher** only when the CI excludes 1 *and* p (Holm) < {summary['alpha']}; "
                    "otherwise *not significant*. Steps to reach = median first step from which the error stays at "

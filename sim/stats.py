@@ -6,7 +6,9 @@ so two strategies are compared *paired*, run by run:
 - :func:`paired_comparison`: per-run error ratio ``e_s / e_b`` and difference ``e_s - e_b``
   against a baseline b, the median of each with a paired bootstrap 95 % CI (runs are
   resampled as pairs), the win rate (fraction of runs where s has the smaller error, ties
-  count half) with its CI, and the two-sided Wilcoxon signed-rank p-value of the log ratios;
+  count half) with its exact CI (:func:`win_rate_ci`), and the two-sided Wilcoxon
+  signed-rank p-value of the log ratios;
+- :func:`clopper_pearson`: the exact (Clopper-Pearson) binomial interval;
 - :func:`wilcoxon_signed_rank`: exact null distribution when there are no ties and at most
   :data:`EXACT_MAX` non-zero pairs, else the normal approximation with the tie-corrected
   variance (no continuity correction; scipy.stats.wilcoxon's defaults);
@@ -77,6 +79,76 @@ def bootstrap_ci(values, stat, rng: np.random.Generator, n: int = BOOTSTRAP,
     s = stat(x[idx], axis=1)
     with np.errstate(invalid="ignore"):
         return (float(np.percentile(s, 2.5)), float(np.percentile(s, 97.5)))
+
+
+def _binomial_tail_logs(trials: int) -> np.ndarray:
+    """log C(trials, k), k = 0..trials."""
+    log_fact = np.concatenate(([0.0], np.cumsum(np.log(np.arange(1, trials + 1, dtype=float)))))
+    return log_fact[-1] - log_fact - log_fact[::-1]
+
+
+def _binomial_sf(successes: int, trials: int, p: float, log_choose: np.ndarray) -> float:
+    """P(X >= successes) for X ~ Binomial(trials, p), 0 < p < 1 (log-sum-exp of the pmf)."""
+    k = np.arange(successes, trials + 1, dtype=float)
+    logs = log_choose[successes:] + k * math.log(p) + (trials - k) * math.log1p(-p)
+    top = float(np.max(logs))
+    return float(min(1.0, math.exp(top) * np.sum(np.exp(logs - top))))
+
+
+def clopper_pearson(successes: int, trials: int, level: float = 0.95) -> tuple[float, float]:
+    """The exact (Clopper-Pearson) ``level`` interval of a binomial proportion from
+    ``successes`` of ``trials``: the p with P(X >= successes) = alpha/2 and the p with
+    P(X <= successes) = alpha/2 (bisection on the binomial tail), 0 and 1 at the ends.
+    Its coverage is at least ``level`` for every p, near 0 and 1 as well: from 20 of 20
+    the lower end is (alpha/2)^(1/20) = 0.83, where a percentile bootstrap gives the
+    point [1, 1]."""
+    if not (isinstance(trials, int) and trials >= 1 and isinstance(successes, int) and 0 <= successes <= trials):
+        raise ValueError(f"clopper_pearson: need 0 <= successes <= trials, trials >= 1, got {successes!r}, {trials!r}")
+    tail = 0.5 * (1.0 - level)
+    log_choose = _binomial_tail_logs(trials)
+
+    def solve(f) -> float:        # f increasing in p, f(p) = tail
+        lo, hi = 0.0, 1.0
+        for _ in range(100):
+            mid = 0.5 * (lo + hi)
+            if f(mid) < tail:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
+    lower = 0.0 if successes == 0 else (
+        tail ** (1.0 / trials) if successes == trials else solve(lambda p: _binomial_sf(successes, trials, p, log_choose)))
+    upper = 1.0 if successes == trials else (
+        1.0 - tail ** (1.0 / trials) if successes == 0 else
+        1.0 - solve(lambda q: _binomial_sf(trials - successes, trials, q, log_choose)))
+    return (lower, upper)
+
+
+def win_rate_ci(win, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
+                min_n: int = MIN_CI_RUNS) -> tuple[float, float]:
+    """95 % CI of a win rate: ``win`` per run 1 (won), 0 (lost) or 0.5 (tie), the rate their
+    mean. The exact interval (:func:`clopper_pearson`) of the wins among the runs that are
+    not ties, mapped onto all runs with each tie half a win: (m [lo, hi] + ties / 2) / n for
+    m = n - ties (every run a tie: the point 0.5, as the sign test drops ties). A percentile
+    bootstrap of the mean is no interval near 0 and 1: 20 wins of 20 resample to the point
+    [1, 1]. (nan, nan) for fewer than ``min_n`` runs, as :func:`bootstrap_ci`; the draws a
+    bootstrap of the runs would take are still taken, so the intervals computed after it
+    from the same ``rng`` keep theirs."""
+    w = np.asarray(win, dtype=float).ravel()
+    if w.size == 0:
+        return (math.nan, math.nan)
+    rng.integers(0, w.size, size=(n_boot, w.size))
+    if w.size < min_n:
+        return (math.nan, math.nan)
+    n, ties, wins = int(w.size), int(np.sum(w == 0.5)), int(np.sum(w == 1.0))
+    if ties + wins + int(np.sum(w == 0.0)) != n:
+        raise ValueError("win_rate_ci: a run's win must be 0, 0.5 or 1")
+    m = n - ties
+    if m == 0:
+        return (0.5, 0.5)
+    lo, hi = clopper_pearson(wins, m)
+    return ((m * lo + 0.5 * ties) / n, (m * hi + 0.5 * ties) / n)
 
 
 def _ranks(a: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -208,7 +280,8 @@ def paired_comparison(errors, baseline, rng: np.random.Generator, n_boot: int = 
     """Paired statistics of per-run errors (m; inf = no estimate) against the baseline's.
 
     Keys: ``n``, ``median_ratio`` and ``median_ratio_ci`` (paired bootstrap 95 %),
-    ``median_difference`` / ``median_difference_ci`` (m), ``win_rate`` / ``win_rate_ci``,
+    ``median_difference`` / ``median_difference_ci`` (m), ``win_rate`` / ``win_rate_ci`` (exact:
+    :func:`win_rate_ci`),
     ``wilcoxon_p`` (two-sided, on the log ratios) and ``wilcoxon_method``.
     """
     e = np.asarray(errors, dtype=float)
@@ -238,7 +311,7 @@ def paired_comparison(errors, baseline, rng: np.random.Generator, n_boot: int = 
         "median_difference": med_diff,
         "median_difference_ci": diff_ci,
         "win_rate": float(np.mean(win)),
-        "win_rate_ci": bootstrap_ci(win, np.mean, rng, n_boot),
+        "win_rate_ci": win_rate_ci(win, rng, n_boot),
         "wilcoxon_p": test["p"],
         "wilcoxon_method": test["method"],
     }
@@ -321,7 +394,7 @@ def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
     return out
 
 
-__all__ = ["BOOTSTRAP", "EXACT_MAX", "MIN_CI_RUNS", "P95_CI_RUNS", "bootstrap_ci", "chi2_even_quantile", "chi2_even_sf", "holm",
+__all__ = ["BOOTSTRAP", "EXACT_MAX", "MIN_CI_RUNS", "P95_CI_RUNS", "bootstrap_ci", "chi2_even_quantile", "clopper_pearson", "chi2_even_sf", "holm",
            "min_runs_for_quantile_ci", "min_runs_for_significance", "nees_test", "paired_comparison", "paired_ratio", "smallest_signed_rank_p",
-           "steps_to_accuracy", "verdict", "wilcoxon_signed_rank",
+           "steps_to_accuracy", "verdict", "wilcoxon_signed_rank", "win_rate_ci",
            "worst_case_percentile"]

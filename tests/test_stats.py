@@ -15,6 +15,7 @@ from robustloc.sim.stats import (
     _signed_rank_null,
     bootstrap_ci,
     chi2_even_quantile,
+    clopper_pearson,
     chi2_even_sf,
     holm,
     min_runs_for_quantile_ci,
@@ -25,6 +26,7 @@ from robustloc.sim.stats import (
     steps_to_accuracy,
     verdict,
     wilcoxon_signed_rank,
+    win_rate_ci,
 )
 
 
@@ -79,7 +81,8 @@ def test_paired_ci_on_a_constructed_case_with_a_known_answer():
     # every pair has ratio 0.8: the bootstrap CI of the median ratio is the point itself
     assert res["median_ratio"] == pytest.approx(0.8)
     assert res["median_ratio_ci"] == pytest.approx((0.8, 0.8))
-    assert res["win_rate"] == 1.0 and res["win_rate_ci"] == (1.0, 1.0)
+    # 20 wins of 20: the exact interval's lower end is (0.025)^(1/20), not the point 1
+    assert res["win_rate"] == 1.0 and res["win_rate_ci"] == pytest.approx((0.025 ** (1 / 20), 1.0), abs=1e-12)
     # 20 tied negative log ratios: W+ = 0, var = 20*21*41/24 - (20^3 - 20)/48 = 551.25
     assert res["wilcoxon_method"] == "normal"
     assert res["wilcoxon_p"] == pytest.approx(math.erfc(105 / math.sqrt(551.25) / math.sqrt(2)), rel=1e-12)
@@ -229,3 +232,40 @@ def test_a_95th_percentile_gets_no_bootstrap_interval_from_fewer_runs_than_can_c
         assert all(math.isnan(v) for v in bootstrap_ci(rng.uniform(size=n), _p95, rng, min_n=P95_CI_RUNS))
     lo, hi = bootstrap_ci(rng.uniform(size=59), _p95, rng, min_n=P95_CI_RUNS)
     assert 0.0 <= lo < hi <= 1.0
+
+
+def test_clopper_pearson_hand_computed():
+    # the ends in closed form, and binom.test(9, 10) / (5, 10) of R
+    assert clopper_pearson(200, 200) == pytest.approx((0.025 ** (1 / 200), 1.0), abs=1e-12)
+    assert clopper_pearson(0, 10) == pytest.approx((0.0, 1.0 - 0.025 ** (1 / 10)), abs=1e-12)
+    assert clopper_pearson(9, 10) == pytest.approx((0.5549838829718, 0.9974714214555), abs=1e-10)
+    assert clopper_pearson(5, 10) == pytest.approx((0.1870860284474, 0.8129139715526), abs=1e-10)
+    with pytest.raises(ValueError):
+        clopper_pearson(3, 2)
+
+
+def test_win_rate_ci_covers_a_win_rate_near_one():
+    # a percentile bootstrap of the mean resamples 20 wins of 20 to the point [1, 1], so for a
+    # true win rate of 0.97 on 20 runs its interval missed in about 60 % of the data sets; the
+    # exact interval misses in at most 5 % (300 data sets: 15 expected at most, sd 3.8)
+    rng = np.random.default_rng(11)
+    for p, n in ((0.97, 20), (0.995, 200)):
+        misses = 0
+        for _ in range(300):
+            lo, hi = win_rate_ci((rng.random(n) < p).astype(float), rng, n_boot=50)
+            misses += not lo <= p <= hi
+        assert misses <= 27, (p, n, misses)
+
+
+def test_win_rate_ci_counts_a_tie_half_and_keeps_the_bootstrap_draws():
+    # 6 wins, 2 losses, 4 ties of 12: the exact interval of 6 of 8, each tie half a win
+    win = np.array([1.0] * 6 + [0.0] * 2 + [0.5] * 4)
+    lo, hi = clopper_pearson(6, 8)
+    assert win_rate_ci(win, np.random.default_rng(0)) == pytest.approx(((8 * lo + 2) / 12, (8 * hi + 2) / 12))
+    assert win_rate_ci(np.full(10, 0.5), np.random.default_rng(0)) == (0.5, 0.5)
+    assert all(math.isnan(v) for v in win_rate_ci(np.ones(5), np.random.default_rng(0)))
+    # it takes the draws a bootstrap of the runs takes: the intervals after it do not move
+    a, b = np.random.default_rng(4), np.random.default_rng(4)
+    win_rate_ci(win, a)
+    bootstrap_ci(win, np.mean, b)
+    assert a.integers(0, 1 << 30) == b.integers(0, 1 << 30)
