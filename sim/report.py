@@ -530,17 +530,26 @@ def metre_decimals(scale: float) -> int:
 MAX_METRE_DECIMALS = 10
 
 
-def error_decimals(summary: dict) -> int:
-    """Decimals of summary.md's errors (m): :func:`metre_decimals` of the initial range, or more
-    where the smallest median error of any strategy and checkpoint needs them for three
-    significant digits (at most :data:`MAX_METRE_DECIMALS`): paper-2016's adaptive-d ends near
-    0.6 mm, which 4 decimals printed as 0.0006 [0.0006, 0.0007]."""
-    nd = metre_decimals(summary["initial_range"])
-    errors = [v for e in summary["strategies"].values() for v in e["median_error"].values()
-              if v is not None and math.isfinite(v) and v > 0]
-    if errors:
-        nd = max(nd, 2 - math.floor(math.log10(min(errors))))
+def error_decimals(values, scale: float) -> int:
+    """Decimals of one cell of summary.md's errors (m; a value and its CI, or one value):
+    :func:`metre_decimals` of ``scale`` (the initial range), or more where the cell's
+    smallest non-zero value needs them for three significant digits (at most
+    :data:`MAX_METRE_DECIMALS`). Per cell, not per table: paper-2016's adaptive-d ends near
+    0.6 mm, which the range's 4 decimals printed as 0.0006 [0.0006, 0.0007], and its 6
+    decimals given to every cell printed identification-d's 0.0960 [0.0447, 0.1301] as
+    0.096007 [0.044662, 0.130076], digits far inside its CI."""
+    nd = metre_decimals(scale)
+    mags = [abs(v) for v in values if v is not None and math.isfinite(v) and v != 0]
+    if mags:
+        nd = max(nd, 2 - math.floor(math.log10(min(mags))))
     return min(nd, MAX_METRE_DECIMALS)
+
+
+def _metres(v, ci=None, scale: float = 1.0) -> str:
+    """summary.md's cell of an error (m) ``v`` [with its ``ci``], to :func:`error_decimals`."""
+    if ci is None:
+        return _f(v, error_decimals([v], scale))
+    return _ci(v, ci, error_decimals([v, *ci], scale))
 
 
 def _p(v):
@@ -654,10 +663,11 @@ def markdown(summary: dict, command: str) -> str:
              f"| divergent | final dist / initial | RMSE/√trCRLB known positions{bound_tag} "
              f"| RMSE/√trCRLB graph at truth{bound_tag} | NEES (2 ideal) | NEES test | s/run |",
              "|---|" + "---|" * (len(cps) + 9)]
-    nd = error_decimals(summary)
+    scale = summary["initial_range"]
     for s, e in per.items():
-        med = [_ci(e["median_error"][c], e["median_error_ci"][c], nd) for c in cps]
-        lines.append(f"| {s} | " + " | ".join(med) + f" | {_f(e['mean_error'][last], nd)} | {_f(e['p95_error'][last], nd)} | "
+        med = [_metres(e["median_error"][c], e["median_error_ci"][c], scale) for c in cps]
+        lines.append(f"| {s} | " + " | ".join(med) + f" | {_metres(e['mean_error'][last], scale=scale)} | "
+                     f"{_metres(e['p95_error'][last], scale=scale)} | "
                      f"{e['divergent_runs']} | {_f(e['final_distance_ratio'], 3)} | "
                      f"{_bound_cell(e, 'crlb', summary['runs'])} | {_bound_cell(e, 'graph_bound', summary['runs'])} | "
                      f"{_f(e['nees'], 2)} | {_nees_cell(e.get('nees_test'))} | {_f(e['runtime_per_run_s'], 3)} |")
@@ -715,7 +725,7 @@ def markdown(summary: dict, command: str) -> str:
             v = q["verdict"]
             cells = [_f(pb[c]["median_ratio"], 3) for c in cps[:-1]]
             cells += [_ci(q["median_ratio"], q["median_ratio_ci"], 3), _ci(q["median_difference"],
-                      q["median_difference_ci"], nd), _ci(q["win_rate"], q["win_rate_ci"], 2),
+                      q["median_difference_ci"], error_decimals([q["median_difference"]], scale)), _ci(q["win_rate"], q["win_rate_ci"], 2),
                       _p(q["wilcoxon_p_holm"]), f"**{v}**" if v != "not significant" else v]
             st = per[s]["steps_to_accuracy"]
             cells += [_steps_cell(st[str(a)], steps) for a in levels]
@@ -864,7 +874,7 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
              "|---|" + "---|" * (2 * len(seeds) + 1)]
     for name in [n for n in first["strategies"] if all(n in x["strategies"] for x in summaries)]:
         med = [x["strategies"][name]["median_error"][last] for x in summaries]
-        cells = [_ci(m, x["strategies"][name]["median_error_ci"][last], error_decimals(x))
+        cells = [_metres(m, x["strategies"][name]["median_error_ci"][last], x["initial_range"])
                  for m, x in zip(med, summaries)]
         ok = [m for m in med if m]
         cells.append(_f(max(ok) / min(ok), 2) if len(ok) == len(med) else "–")

@@ -17,7 +17,7 @@ import pytest
 from robustloc.cli import main as cli_main
 from robustloc.errors import ConfigError
 from robustloc.sim.compare import compare
-from robustloc.sim.report import MIN_SHAPE_PATH, claims, metre_decimals, paired_block, thirty_percent_line
+from robustloc.sim.report import MIN_SHAPE_PATH, claims, markdown, metre_decimals, paired_block, seeds_markdown, thirty_percent_line
 from robustloc.scenario_files import NUMERIC_KEYS, TRUTH_KEYS, load_mission
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.stats import chi2_even_quantile
@@ -706,3 +706,37 @@ def test_errors_of_a_millimetre_geometry_keep_their_significant_digits(tmp_path)
     assert float(row.split(" | ")[4].split(" ")[0]) == pytest.approx(diff, rel=5e-3, abs=5e-7)
     # the paper's geometry keeps its 4 decimals
     assert metre_decimals(1.0) == metre_decimals(0.3) == 4 and metre_decimals(1e-3) == 6
+
+
+def _significant_digits(text: str) -> int:
+    return len(text.lstrip("-").replace(".", "").lstrip("0"))
+
+
+def test_each_error_cell_keeps_three_significant_digits_and_no_more(tmp_path):
+    """One strategy's errors a thousandth of another's (paper-2016's adaptive-d ends near
+    0.6 mm, identification-d near 2 cm): the table took the decimals the smallest median
+    needs for every cell, and printed identification-d's 0.0960 [0.0447, 0.1301] as
+    0.096007 [0.044662, 0.130076]; each cell now has the decimals its own smallest value
+    needs (three significant digits, at least the 4 decimals of the 1 m range)."""
+    import copy
+
+    res = compare("paper-2016", runs=6, steps=12, strategies="identification-d,posterior-d", out=tmp_path / "o",
+                  figures=False)
+    summary = copy.deepcopy(res.summary)
+    e = summary["strategies"]["posterior-d"]
+    for key in ("median_error", "mean_error", "p95_error"):
+        e[key] = {c: v * 1e-3 for c, v in e[key].items()}
+    e["median_error_ci"] = {c: [v * 1e-3 for v in ci] for c, ci in e["median_error_ci"].items()}
+    md = markdown(summary, "cmd")
+    seeds = seeds_markdown([summary, summary], "cmd")
+    for name in ("identification-d", "posterior-d"):
+        for text in (md, seeds):
+            row = next(line for line in text.splitlines() if line.startswith(f"| {name} | "))
+            cells = row.split(" | ")[1:4] if text is md else row.split(" | ")[1:3]
+            for cell in cells:
+                numbers = re.findall(r"-?\d+\.\d+", cell)
+                assert numbers, row
+                digits = min(_significant_digits(x) for x in numbers)
+                decimals = {len(x.partition(".")[2]) for x in numbers}
+                # three significant digits, or the 4 decimals of the 1 m range where they give more
+                assert len(decimals) == 1 and digits >= 3 and (digits == 3 or decimals == {4}), (name, cell)
