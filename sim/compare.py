@@ -438,8 +438,11 @@ def compare_seeds(scenario: str | Scenario = "paper-2016", *, seeds: tuple[int, 
     """:func:`compare` once per seed into ``out/seed-<n>``, then ``out/seeds.md`` and
     ``out/seeds.json`` side by side (the within-seed CIs and the spread across seeds)."""
     seeds = tuple(seeds)
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise ConfigError(f"seeds must be distinct, got {seeds!r}")
+    if not seeds:
+        raise ConfigError("no seed given: --seeds takes comma-separated seeds or ranges (0,1,2 or 0-2)")
+    if len(set(seeds)) != len(seeds):
+        twice = next(s for s in seeds if seeds.count(s) > 1)
+        raise ConfigError(f"seeds must be distinct, got seed {twice} twice in {','.join(map(str, seeds))}")
     out = Path(out)
     check_output_dir(out)
     for s in seeds:                       # every seed's arguments and folder checked before any run

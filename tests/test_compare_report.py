@@ -282,6 +282,17 @@ def test_seed_and_seeds_together_are_refused(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("seeds, message", [("", "no seed given"), (",", "no seed given"),
+                                            ("1,2,1", "seed 1 twice")])
+def test_an_empty_or_repeated_seed_list_is_named_so(tmp_path, capsys, seeds, message):
+    # an empty --seeds was refused as "seeds must be distinct, got ()"
+    out = tmp_path / "never"
+    assert cli_main(["compare", "--seeds", seeds, "--runs", "1", "--steps", "3", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+    assert not out.exists()
+
+
 def _compare_stderr(tmp_path, *flags) -> str:
     scenario = tmp_path / "outliers.toml"
     scenario.write_text("outlier_rate = 0.6\n")
