@@ -52,7 +52,7 @@ from robustloc.sim.compare import (
     named_strategies,
     stale_outputs,
 )
-from robustloc.sim.report import ALPHA, AWARE_FAMILIES, REFERENCE, runs_text, too_few_runs
+from robustloc.sim.report import ALPHA, AWARE_FAMILIES, REFERENCE, error_decimals, runs_text, too_few_runs
 from robustloc.sim.scenarios import Scenario, check_folder_name, load_scenario
 from robustloc.sim.strategies import family, parse_strategies
 
@@ -239,7 +239,9 @@ def grid_markdown(result: dict, command: str) -> str:
         for s in strategies:
             c = cells[s]
             if c["ratio"] is None:
-                txt = f"{'baseline, ' if s == baseline else ''}{_f(c['median_error'], 4)} m"
+                # three significant digits (at least 4 decimals): a 5 cm geometry's 0.000502 m was 0.0005
+                nd = error_decimals([c["median_error"]], 1.0)
+                txt = f"{'baseline, ' if s == baseline else ''}{_f(c['median_error'], nd)} m"
             else:
                 txt = f"{_f(c['ratio'])} [{_f(c['ratio_ci'][0])}, {_f(c['ratio_ci'][1])}]"
                 if c["verdict"] != "not significant":

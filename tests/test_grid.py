@@ -10,7 +10,7 @@ import pytest
 
 from robustloc.cli import main as cli_main
 from robustloc.errors import ConfigError
-from robustloc.sim.grid import compare_grid, load_grid
+from robustloc.sim.grid import compare_grid, grid_markdown, load_grid
 from robustloc.sim.scenarios import CASES, load_scenario
 
 TINY = """
@@ -225,6 +225,17 @@ def test_a_grid_without_a_baseline_pairs_nothing_and_says_so(tmp_path):
     assert "None" not in md and "No baseline among the strategies" in md and "baseline," not in md
     assert not (out / "grid.png").exists()
     assert not (out / "paper-2016" / "paired.png").exists() and (out / "paper-2016" / "error.png").is_file()
+
+
+def test_an_unpaired_cell_keeps_three_significant_digits_of_its_error():
+    # a grid without a baseline printed a 5 cm geometry's 0.000502 m as 0.0005 m
+    cell = {"median_error": 0.000502, "divergent_runs": 0, "nees": 2.0, "ratio": None, "ratio_ci": [None, None],
+            "verdict": "unpaired", "win_rate": None}
+    result = {"strategies": ["posterior-d", "straight"], "baseline": None, "runs": 2, "seed": 0, "estimator": "graph",
+              "guard": True, "candidates": 360, "claims": {},
+              "table": {"near": {"posterior-d": cell, "straight": cell | {"median_error": 0.1234}}}}
+    md = grid_markdown(result, "cmd")
+    assert "| near | 0.000502 m; 0 div; NEES 2.00 | 0.1234 m; 0 div; NEES 2.00 |" in md
 
 
 @pytest.mark.parametrize("name", ["grid.md", "Summary.JSON", "runs.csv", "seeds.md"])
