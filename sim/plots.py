@@ -291,9 +291,10 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
                 ax.plot(np.clip([lo, hi], lo_lim, hi_lim), [y, y], color=c, lw=1.4)
             ax.plot(np.clip(m, lo_lim, hi_lim), y, marker=markers[j % 3], color=c, mfc=c if sig else "white", ms=6,
                     ls="none", label=f"step {cp}" if i == 0 else None)
-            if not lo_lim <= m <= hi_lim:
+            if not lo_lim <= m <= hi_lim:       # off the axis: its median and CI in figures
                 right = m > hi_lim
-                ax.annotate(f"{m:.3g} →" if right else f"← {m:.3g}", (np.clip(m, lo_lim, hi_lim), y),
+                text = f"{m:.3g}" + (f" [{lo:.3g}, {hi:.3g}]" if lo is not None and hi is not None else "")
+                ax.annotate(f"{text} →" if right else f"← {text}", (np.clip(m, lo_lim, hi_lim), y),
                             xytext=(-9 if right else 9, 0), textcoords="offset points", ha="right" if right else "left",
                             va="center", fontsize=7, color=c)
     ax.axvline(1.0, color="black", lw=0.9)

@@ -751,3 +751,24 @@ def test_each_error_cell_keeps_three_significant_digits_and_no_more(tmp_path):
                 decimals = {len(x.partition(".")[2]) for x in numbers}
                 # three significant digits, or the 4 decimals of the 1 m range where they give more
                 assert len(decimals) == 1 and digits >= 3 and (digits == 3 or decimals == {4}), (name, cell)
+
+
+def test_a_paired_ratio_off_the_figures_axis_is_written_with_its_interval():
+    """adaptive-d's 0.036 [0.031, 0.042] lies left of the axis's 0.2: the figure wrote "← 0.036"
+    and drew no interval, under a title promising the median and its CI."""
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.compare import CompareConfig
+    from robustloc.sim.plots import paired_figure
+
+    summary = _summary(ratio=0.05)
+    summary["strategies"]["uncertainty-d"]["paired"]["3"]["median_ratio_ci"] = [0.031, 0.042]
+    summary["strategies"]["uncertainty-d"]["paired"]["3"]["median_ratio"] = 0.036
+    config = CompareConfig(scenario=load_scenario("paper-2016"), strategies=("identification-d", "uncertainty-d"),
+                           runs=60, steps=120)
+    fig = paired_figure(config, summary)
+    try:
+        texts = [t.get_text() for t in fig.axes[0].texts]
+        assert "← 0.036 [0.031, 0.042]" in texts, texts
+    finally:
+        plt.close(fig)
