@@ -423,7 +423,11 @@ def grid_figure(result: dict, command: str | None = None):
             head = "baseline" if c["ratio"] is None else f"{c['ratio']:.2f}" + (
                 "*" if c["verdict"] in ("lower", "higher") else "")
             nees = "–" if c["nees"] is None else f"{c['nees']:.1f}"
-            ax.text(j, i, f"{head}\n{c['divergent_runs']} div, NEES {nees}", ha="center", va="center", fontsize=7.5)
+            # white on the dark ends of the colour map (black was unreadable on a ratio below 0.3)
+            r, g, b, _ = im.cmap(norm(np.clip(ratio[i, j], 0.25, 4.0)))
+            ink = "white" if 0.299 * r + 0.587 * g + 0.114 * b < 0.45 else "black"
+            ax.text(j, i, f"{head}\n{c['divergent_runs']} div, NEES {nees}", ha="center", va="center", fontsize=7.5,
+                    color=ink)
     ax.set_xticks(range(len(cols)), cols, rotation=25, ha="right", fontsize=8.5)
     ax.set_yticks(range(len(rows)), rows, fontsize=8.5)
     bar = fig.colorbar(im, ax=ax, fraction=0.04)

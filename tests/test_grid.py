@@ -238,6 +238,26 @@ def test_an_unpaired_cell_keeps_three_significant_digits_of_its_error():
     assert "| near | 0.000502 m; 0 div; NEES 2.00 | 0.1234 m; 0 div; NEES 2.00 |" in md
 
 
+def test_a_grid_cells_text_is_white_on_the_dark_ends_of_the_colour_map():
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.plots import grid_figure
+
+    def cell(ratio):
+        return {"median_error": 0.01, "divergent_runs": 0, "nees": 2.0, "ratio": ratio, "ratio_ci": [None, None],
+                "verdict": "baseline" if ratio is None else "not significant", "win_rate": None}
+
+    result = {"strategies": ["identification-d", "a", "b", "c"], "baseline": "identification-d", "runs": 6, "seed": 0,
+              "estimator": "graph", "guard": True,
+              "table": {"s": {"identification-d": cell(None), "a": cell(0.16), "b": cell(1.05), "c": cell(3.9)}}}
+    fig = grid_figure(result)
+    try:
+        ink = {t.get_text().split("\n")[0]: t.get_color() for t in fig.axes[0].texts}
+        assert ink == {"baseline": "black", "0.16": "white", "1.05": "black", "3.90": "white"}, ink
+    finally:
+        plt.close(fig)
+
+
 @pytest.mark.parametrize("name", ["grid.md", "Summary.JSON", "runs.csv", "seeds.md"])
 def test_a_scenario_named_like_an_output_file_is_refused_before_any_run(tmp_path, capsys, name):
     (tmp_path / "s.toml").write_text(f'name = "{name}"\nsource = [1.0, 2.0]\n')
