@@ -666,7 +666,11 @@ def markdown(summary: dict, command: str) -> str:
     scale = summary["initial_range"]
     for s, e in per.items():
         med = [_metres(e["median_error"][c], e["median_error_ci"][c], scale) for c in cps]
-        lines.append(f"| {s} | " + " | ".join(med) + f" | {_metres(e['mean_error'][last], scale=scale)} | "
+        # the mean is over the runs with an estimate (the median ranks the others the worst): say how many
+        missing = e.get("missing_estimates", {}).get(last, 0)
+        mean = _metres(e["mean_error"][last], scale=scale) + (
+            f" *({summary['runs'] - missing} of {summary['runs']})*" if missing else "")
+        lines.append(f"| {s} | " + " | ".join(med) + f" | {mean} | "
                      f"{_metres(e['p95_error'][last], scale=scale)} | "
                      f"{e['divergent_runs']} | {_f(e['final_distance_ratio'], 3)} | "
                      f"{_bound_cell(e, 'crlb', summary['runs'])} | {_bound_cell(e, 'graph_bound', summary['runs'])} | "

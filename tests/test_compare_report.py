@@ -772,3 +772,19 @@ def test_a_paired_ratio_off_the_figures_axis_is_written_with_its_interval():
         assert "← 0.036 [0.031, 0.042]" in texts, texts
     finally:
         plt.close(fig)
+
+
+def test_a_mean_error_over_fewer_runs_than_the_median_says_how_many(tmp_path):
+    """A run without an estimate ranks as the worst in the median and is left out of the mean:
+    summary.md printed that mean as if over every run."""
+    import copy
+
+    res = compare("paper-2016", runs=2, steps=6, strategies="identification-d,posterior-d", out=tmp_path / "o",
+                  figures=False)
+    summary = copy.deepcopy(res.summary)
+    summary["strategies"]["posterior-d"]["missing_estimates"]["6"] = 1
+    md = markdown(summary, "cmd")
+    rows = {name: next(line for line in md.splitlines() if line.startswith(f"| {name} | "))
+            for name in ("identification-d", "posterior-d")}
+    assert rows["posterior-d"].split(" | ")[4].endswith("*(1 of 2)*"), rows
+    assert "of 2)*" not in rows["identification-d"].split(" | ")[4], rows
