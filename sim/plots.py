@@ -291,9 +291,10 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
                 ax.plot(np.clip([lo, hi], lo_lim, hi_lim), [y, y], color=c, lw=1.4)
             ax.plot(np.clip(m, lo_lim, hi_lim), y, marker=markers[j % 3], color=c, mfc=c if sig else "white", ms=6,
                     ls="none", label=f"step {cp}" if i == 0 else None)
-            if not lo_lim <= m <= hi_lim:
+            if not lo_lim <= m <= hi_lim:       # off the axis: its median and CI in figures
                 right = m > hi_lim
-                ax.annotate(f"{m:.3g} →" if right else f"← {m:.3g}", (np.clip(m, lo_lim, hi_lim), y),
+                text = f"{m:.3g}" + (f" [{lo:.3g}, {hi:.3g}]" if lo is not None and hi is not None else "")
+                ax.annotate(f"{text} →" if right else f"← {text}", (np.clip(m, lo_lim, hi_lim), y),
                             xytext=(-9 if right else 9, 0), textcoords="offset points", ha="right" if right else "left",
                             va="center", fontsize=7, color=c)
     ax.axvline(1.0, color="black", lw=0.9)
@@ -422,7 +423,11 @@ def grid_figure(result: dict, command: str | None = None):
             head = "baseline" if c["ratio"] is None else f"{c['ratio']:.2f}" + (
                 "*" if c["verdict"] in ("lower", "higher") else "")
             nees = "–" if c["nees"] is None else f"{c['nees']:.1f}"
-            ax.text(j, i, f"{head}\n{c['divergent_runs']} div, NEES {nees}", ha="center", va="center", fontsize=7.5)
+            # white on the dark ends of the colour map (black was unreadable on a ratio below 0.3)
+            r, g, b, _ = im.cmap(norm(np.clip(ratio[i, j], 0.25, 4.0)))
+            ink = "white" if 0.299 * r + 0.587 * g + 0.114 * b < 0.45 else "black"
+            ax.text(j, i, f"{head}\n{c['divergent_runs']} div, NEES {nees}", ha="center", va="center", fontsize=7.5,
+                    color=ink)
     ax.set_xticks(range(len(cols)), cols, rotation=25, ha="right", fontsize=8.5)
     ax.set_yticks(range(len(rows)), rows, fontsize=8.5)
     bar = fig.colorbar(im, ax=ax, fraction=0.04)
