@@ -45,6 +45,8 @@ share in :mod:`robustloc.graphs.records`; the graph estimator's entry, gate and 
 from __future__ import annotations
 
 import collections
+import contextlib
+import contextvars
 import logging
 import math
 import time
@@ -85,6 +87,22 @@ MAX_WINDOW_BEARINGS_PER_POSE = 4
 #: estimate is what is wrong: the estimator restarts from its records (re-entry, gate reset)
 LOCKOUT_WINDOW = 10
 LOCKOUT_REFUSED = 5
+#: set (:func:`gate_restarts_counted`) by a caller that counts those restarts itself (``restarts``)
+#: and says them its own way: a comparison once per strategy, ``robustloc serve`` at most once
+#: a minute; the warning of each is then not logged (any other caller keeps it)
+_GATE_RESTARTS_COUNTED: contextvars.ContextVar[bool] = contextvars.ContextVar("gate_restarts_counted",
+                                                                              default=False)
+
+
+@contextlib.contextmanager
+def gate_restarts_counted():
+    """Within it (in this thread or task), an estimator restarting because the gate refused
+    most new bearings does not warn of it: the caller reads ``restarts`` and says them."""
+    token = _GATE_RESTARTS_COUNTED.set(True)
+    try:
+        yield
+    finally:
+        _GATE_RESTARTS_COUNTED.reset(token)
 
 
 class MergedBearings:
@@ -479,8 +497,9 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         try:
             self._commit(entering, entry[0] if entering else None, entry[3] if entering else ())
             if self._entered and sum(self._gate_recent) >= LOCKOUT_REFUSED:
-                log.warning("the gate refused %d of the last %d bearings: restarting from the records",
-                            sum(self._gate_recent), len(self._gate_recent), extra={"gate_restart": True})
+                if not _GATE_RESTARTS_COUNTED.get():
+                    log.warning("the gate refused %d of the last %d bearings: restarting from the records",
+                                sum(self._gate_recent), len(self._gate_recent), extra={"gate_restart": True})
                 self.restarts += 1
                 self._regated = set()      # the estimate was wrong: its re-gate verdicts too
                 reason = self._restart()

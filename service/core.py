@@ -30,7 +30,7 @@ import numpy as np
 from robustloc.bridges.messages import Diagnostics, Estimate, MessageError, Plan, Rejection
 from robustloc.bridges.signing import PayloadKeys
 from robustloc.errors import InputError, RobustlocError
-from robustloc.graphs.estimator import EstimateSnapshot, make_estimator
+from robustloc.graphs.estimator import EstimateSnapshot, gate_restarts_counted, make_estimator
 from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
 from robustloc.scenario_files import arrival_tolerance
 from robustloc.service.api import ServiceApi
@@ -48,6 +48,11 @@ MAX_REJECTIONS = 50
 #: s: within a burst, at most one diagnostics message per rejection key this often; the
 #: first refusal of a burst is published at once, the rest carry their count (``suppressed``)
 DIAGNOSTICS_INTERVAL = 0.1
+#: s between two warnings that the estimator restarted from its records because the gate refused
+#: most new bearings (a sustained outlier stream restarts it every few bearings): the first at
+#: once, the next, with how many came meanwhile, once this has passed (``estimator.restarts``
+#: counts every one)
+GATE_WARNING_INTERVAL = 60.0
 #: the reason of an idle mission that autostart will start when a vehicle is heard
 AUTOSTART_WAITING = "autostart: waiting for a vehicle's heartbeat"
 
@@ -135,7 +140,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.input_behind = False   # read at each tick: no new command to any vehicle while True
         self.closing = False        # shutting down: a held round is journaled, nothing planned
         self.bearing_keys = PayloadKeys(config.bearing_key, config.vehicles) if config.bearing_key else None
-        self._restore()
+        with gate_restarts_counted():   # the journal's own, warned of when they were made
+            self._restore()
+        #: the estimator's gate restarts already warned of (or replayed), and when the last warning was
+        self._gate_said, self._gate_warned = int(getattr(self.est, "restarts", 0)), -math.inf
         if self.mission == Mission.IDLE and config.autostart:
             # started by the first vehicle's heartbeat (:meth:`_on_heartbeat`), not before
             self.mission_reason = AUTOSTART_WAITING
@@ -193,6 +201,29 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             self.out.publish("diagnostics", message.to_bytes())
         except RobustlocError as exc:  # never let diagnostics take the worker down
             log.warning("cannot publish diagnostics: %s", exc)
+
+    def say_gate_restarts(self, now: float, force: bool = False) -> None:
+        """Warn that the estimator restarted from its records because the gate refused most
+        new bearings (its estimate, not the data, was wrong): the first restart at once, then
+        at most one line every GATE_WARNING_INTERVAL s (clock ``now``) with how many came
+        since the last line (from the update that made them, or the tick once the interval
+        has passed; ``force``: now, as the service stops), so a sustained outlier stream
+        cannot flood the log. Every restart is counted all the same (``estimator.restarts``
+        on diagnostics)."""
+        total = int(getattr(self.est, "restarts", 0))
+        n = total - self._gate_said
+        if n <= 0 or (now - self._gate_warned < GATE_WARNING_INTERVAL and not force):
+            return
+        if self._gate_warned == -math.inf:
+            log.warning("the gate refused most new bearings: the estimate restarted from its records "
+                        "(estimator.restarts %d; the next such warnings are held back %.0f s and said in one line)",
+                        total, GATE_WARNING_INTERVAL)
+        else:
+            held = f"{n - 1} warning{'s' if n > 2 else ''} held back; " if n > 1 else ""
+            log.warning("the gate refused most new bearings: the estimate restarted from its records %d time%s "
+                        "since the last such warning %.0f s ago (%sestimator.restarts %d)",
+                        n, "s" if n > 1 else "", now - self._gate_warned, held, total)
+        self._gate_said, self._gate_warned = total, now
 
     def _plan_from(self, now: float) -> dict[str, list[float]]:
         """The vehicles that will be planned after the coming update (idle or completing a
@@ -262,7 +293,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             marker["plan_from"] = plan_from
         batch = staged + [("update", None, marker)]
         durable = self.journal.append_many_async(batch)
-        snap, refused, decisions = self._compute(batch, now)
+        with gate_restarts_counted():   # said here, by time (:meth:`say_gate_restarts`)
+            snap, refused, decisions = self._compute(batch, now)
+        self.say_gate_restarts(now)
         seqs = durable.result()
         self.snapshot_wall = durable.wall
         self.timings["journal_ms"] = self.journal.last_write_ms
@@ -480,6 +513,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             self.ask_origins(now)
         if self._suppressed:
             self.publish_suppressed()
+        self.say_gate_restarts(now)
         for vs in self.vehicles.values():
             # its last heartbeat's arrival, not when the worker took it: a heartbeat that queued
             # behind a backlog was heard when it arrived

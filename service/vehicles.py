@@ -1279,6 +1279,7 @@ class VehicleControl:
             self._end_of_mission("service shutting down")
         if self._suppressed:       # the coalesced refusals' counts, before the outputs close
             self.publish_diagnostics()
+        self.say_gate_restarts(self.clock(), force=True)   # the restarts held back, if any
 
     def _commanding(self, vs: VehicleState) -> bool:
         """The service drives ``vs`` now (or is configuring it to): a change it did not make is an

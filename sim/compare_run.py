@@ -35,8 +35,6 @@ are the same for every strategy, so strategies see the same noise draws step by 
 
 from __future__ import annotations
 
-import contextvars
-import logging
 import math
 import time
 from dataclasses import dataclass
@@ -45,8 +43,7 @@ import numpy as np
 
 from robustloc.errors import RobustlocError
 from robustloc.graphs.batch import marginal_at
-from robustloc.graphs import estimator as graph_estimator
-from robustloc.graphs.estimator import EstimatorConfig, make_estimator
+from robustloc.graphs.estimator import EstimatorConfig, gate_restarts_counted, make_estimator
 from robustloc.graphs.models import azimuth_gradient, wrap_angle
 from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
 from robustloc.graphs.records import model_floors
@@ -112,21 +109,6 @@ class RunResult:
     #: restarts from the records because the gate refused most new bearings (the graph
     #: estimator's ``restarts``; 0 for the implicit one)
     gate_restarts: int = 0
-
-
-#: set while :func:`simulate_run` runs (in its thread): the estimator's warning that the gate
-#: refused most new bearings (tagged ``gate_restart``) is counted (:attr:`RunResult.gate_restarts`)
-#: and said once per strategy (:func:`robustloc.sim.compare.gate_restart_lines`), not once per
-#: restart; ``robustloc serve`` and any other caller keep it
-_COUNTING_RESTARTS: contextvars.ContextVar[bool] = contextvars.ContextVar("counting_gate_restarts", default=False)
-
-
-class _GateRestartsCounted(logging.Filter):
-    def filter(self, record: logging.LogRecord) -> bool:
-        return not (_COUNTING_RESTARTS.get() and getattr(record, "gate_restart", False))
-
-
-logging.getLogger(graph_estimator.__name__).addFilter(_GateRestartsCounted())
 
 
 def run_seed(seed: int, run: int) -> np.random.SeedSequence:
@@ -277,12 +259,10 @@ def _decide(est, snap, vehicle: int, rule, spec: RunSpec, k: int, pending, rng, 
 def simulate_run(spec: RunSpec) -> RunResult:
     """Drive one run of ``spec.steps`` rounds and return one row per round (1..steps) and one
     path row per (round, vehicle) (module docstring: the fleet's lockstep rounds). The
-    estimator's gate restarts are counted in the result, not logged one by one."""
-    token = _COUNTING_RESTARTS.set(True)
-    try:
+    estimator's gate restarts are counted in the result (:attr:`RunResult.gate_restarts`) and
+    said once per strategy (:func:`robustloc.sim.compare.gate_restart_lines`), not logged one by one."""
+    with gate_restarts_counted():
         return _simulate_run(spec)
-    finally:
-        _COUNTING_RESTARTS.reset(token)
 
 
 def _simulate_run(spec: RunSpec) -> RunResult:
