@@ -83,41 +83,46 @@ Command = SetMode | Arm | GoTo | RequestMessage
 
 _TARGET = M.MAVLink_set_position_target_local_ned_message
 #: the attributes pymavlink's constructor gives every GoTo's message (frame, type mask,
-#: zero velocity, acceleration and yaw, component 1, the unpacked header it never
-#: mutates): :func:`position_target` copies them in one call
+#: zero velocity, acceleration and yaw, the unpacked header it never mutates):
+#: :func:`position_target` copies them in one call
 _TARGET_ATTRIBUTES = dict(vars(_TARGET(0, 0, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
                                        0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0)))
 
 
-def position_target(vehicle: int, x: float, y: float, time_boot_ms: int = 0) -> Any:
-    """``GoTo(x, y, time_boot_ms)``'s SET_POSITION_TARGET_LOCAL_NED to ``vehicle``: the
-    message :func:`encode` gives, attribute for attribute, without running pymavlink's
-    constructor (the service sends one a step, on its loop's critical path)."""
+#: the component a vehicle's autopilot sends from and is commanded at by default: ArduPilot's
+#: (fixed) and PX4's (its default ``MAV_COMP_ID``); the service's ``autopilot_component`` names another
+AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
+
+
+def position_target(vehicle: int, x: float, y: float, time_boot_ms: int = 0,
+                    component: int = AUTOPILOT_COMPONENT) -> Any:
+    """``GoTo(x, y, time_boot_ms)``'s SET_POSITION_TARGET_LOCAL_NED to ``vehicle``'s autopilot
+    ``component``: the message :func:`encode` gives, attribute for attribute, without running
+    pymavlink's constructor (the service sends one a step, on its loop's critical path)."""
     msg = _TARGET.__new__(_TARGET)
     attributes = msg.__dict__
     attributes.update(_TARGET_ATTRIBUTES)
     attributes["time_boot_ms"], attributes["target_system"] = int(time_boot_ms) & 0xFFFFFFFF, vehicle
+    attributes["target_component"] = component
     attributes["x"], attributes["y"] = x, y
     return msg
 
 
-def encode(mav: M.MAVLink, vehicle: int, cmd: Command) -> Any:
-    """The pymavlink message for ``cmd`` addressed to ``vehicle`` (component 1)."""
+def encode(mav: M.MAVLink, vehicle: int, cmd: Command, component: int = AUTOPILOT_COMPONENT) -> Any:
+    """The pymavlink message for ``cmd`` addressed to ``vehicle``'s autopilot ``component``."""
     if isinstance(cmd, GoTo):
-        return position_target(vehicle, cmd.x, cmd.y, cmd.time_boot_ms)
+        return position_target(vehicle, cmd.x, cmd.y, cmd.time_boot_ms, component)
     if isinstance(cmd, SetMode):
-        return mav.command_long_encode(vehicle, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                       cmd.mode, 0, 0, 0, 0, 0)
+        return mav.command_long_encode(vehicle, component, M.MAV_CMD_DO_SET_MODE, 0,
+                                       M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, cmd.mode, 0, 0, 0, 0, 0)
     if isinstance(cmd, Arm):
-        return mav.command_long_encode(vehicle, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1 if cmd.arm else 0,
+        return mav.command_long_encode(vehicle, component, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1 if cmd.arm else 0,
                                        0, 0, 0, 0, 0, 0)
     if isinstance(cmd, RequestMessage):
-        return mav.command_long_encode(vehicle, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, cmd.msg_id, 0, 0, 0, 0, 0, 0)
+        return mav.command_long_encode(vehicle, component, M.MAV_CMD_REQUEST_MESSAGE, 0, cmd.msg_id,
+                                       0, 0, 0, 0, 0, 0)
     raise TypeError(f"not an autopilot command: {cmd!r}")
 
-
-#: the component a vehicle's autopilot sends from: ArduPilot's (fixed) and PX4's (its default)
-AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
 #: HEARTBEAT types of what is no vehicle's autopilot, whatever component it sends from: a
 #: ground station, a companion computer, a gimbal, a camera, a peripheral
 NOT_AUTOPILOT_TYPES = frozenset((
@@ -127,18 +132,48 @@ NOT_AUTOPILOT_TYPES = frozenset((
     M.MAV_TYPE_PARACHUTE, M.MAV_TYPE_ILLUMINATOR, M.MAV_TYPE_LOG))
 
 
-def from_autopilot(msg: Any, vehicle: int) -> bool:
+def says_autopilot(heartbeat: Any) -> bool:
+    """A HEARTBEAT that says it is an autopilot's: its autopilot not MAV_AUTOPILOT_INVALID,
+    its type not NOT_AUTOPILOT_TYPES (what it says, not who sent it)."""
+    return heartbeat.autopilot != M.MAV_AUTOPILOT_INVALID and heartbeat.type not in NOT_AUTOPILOT_TYPES
+
+
+def from_autopilot(msg: Any, vehicle: int, component: int = AUTOPILOT_COMPONENT) -> bool:
     """``msg`` is the autopilot's of system ``vehicle``, what the vehicle's state is taken
     from (its heartbeat's mode and arming, positions, clock, acks, reported target, origin,
-    status text): from that system id and AUTOPILOT_COMPONENT, and a HEARTBEAT only if it
-    says it is an autopilot's (its autopilot not MAV_AUTOPILOT_INVALID, its type not
-    NOT_AUTOPILOT_TYPES). Anything else on the vehicle's system id is not: a companion
-    computer, a gimbal, a camera, a ground station given the vehicle's id, a second
-    autopilot on another component."""
-    if msg.get_srcSystem() != vehicle or msg.get_srcComponent() != AUTOPILOT_COMPONENT:
+    status text): from that system id and the autopilot's ``component`` (one configured
+    component, never one that only claims to be an autopilot: a companion could), and a
+    HEARTBEAT only if it :func:`says_autopilot`. Anything else on the vehicle's system id is
+    not: a companion computer, a gimbal, a camera, a ground station given the vehicle's id,
+    a second autopilot on another component."""
+    if msg.get_srcSystem() != vehicle or msg.get_srcComponent() != component:
         return False
-    return msg.get_type() != "HEARTBEAT" or (msg.autopilot != M.MAV_AUTOPILOT_INVALID
-                                             and msg.type not in NOT_AUTOPILOT_TYPES)
+    return msg.get_type() != "HEARTBEAT" or says_autopilot(msg)
+
+
+#: vehicle types whose ArduPilot firmware is Rover, whose modes :class:`Mode` numbers (a boat runs Rover)
+ROVER_TYPES = frozenset((M.MAV_TYPE_GROUND_ROVER, M.MAV_TYPE_SURFACE_BOAT))
+
+
+def not_rover(heartbeat: Any) -> str | None:
+    """Why an autopilot's HEARTBEAT is none of an ArduPilot Rover, whose custom modes the
+    service reads and commands (GUIDED = 15: on Copter 15 is AUTOTUNE, on PX4 a custom mode
+    is main_mode << 16 | sub_mode << 24): its autopilot not MAV_AUTOPILOT_ARDUPILOTMEGA, its
+    type not in ROVER_TYPES, or its custom mode not enabled (base_mode without
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED: custom_mode means nothing); None for a Rover's."""
+    if heartbeat.autopilot != M.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return f"autopilot {heartbeat.autopilot} ({_enum_name('MAV_AUTOPILOT', heartbeat.autopilot)}), not ArduPilot"
+    if heartbeat.type not in ROVER_TYPES:
+        return f"type {heartbeat.type} ({_enum_name('MAV_TYPE', heartbeat.type)}), not a rover or a boat"
+    if not heartbeat.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return f"base_mode {heartbeat.base_mode} without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED (no mode it is in)"
+    return None
+
+
+def _enum_name(enum: str, value: int) -> str:
+    """The MAVLink name of ``value`` in ``enum`` (e.g. MAV_AUTOPILOT_PX4), or "unknown"."""
+    entry = M.enums.get(enum, {}).get(value)
+    return entry.name if entry is not None else "unknown"
 
 
 @dataclass(frozen=True)

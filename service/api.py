@@ -379,6 +379,8 @@ class ServiceApi:
         # behind on its input: its queue full, inputs held upstream, no command started until caught up
         behind = self.behind_until() == math.inf
         reasons = ([] if worker_alive else ["the worker is not alive"]) + [
+            f"vehicle {v}: its autopilot's heartbeat says {vs.not_rover}: not an ArduPilot Rover, nothing sent"
+            for v, vs in self.vehicles.items() if vs.not_rover is not None] + [
             f"vehicle {v}: {why}" for group, why in (
                 (waiting, "never heard (waiting for its heartbeat)"), (lost, "heartbeat lost"),
                 (rebooted, "rebooted, out of the mission"), (not_ready, "not ready (GUIDED and arming refused)"))

@@ -113,6 +113,7 @@ class ServiceConfig:
     journal: str = "robustloc-journal.db"   # SQLite journal (WAL, synchronous=FULL)
     system_id: int = SERVICE_SYSTEM_ID      # our MAVLink system id: not a ground station's 255
     component_id: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER (a companion computer)
+    autopilot_component: int = 1            # the vehicles' autopilot's component id (PX4's MAV_COMP_ID; ArduPilot: 1)
     autostart: bool = True                  # start the mission as soon as a vehicle is ready
     rounds: bool = False                    # a fleet in lockstep rounds: the update waits for every driven vehicle's report
     on_complete: str = "hold"               # at the mission's end (and on shutdown): hold | disarm | rtl | none
@@ -284,7 +285,7 @@ def _validate(c: ServiceConfig) -> None:
     if c.step > STEP_RANGE_M[1] or 0 < c.step < STEP_RANGE_M[0]:
         raise ConfigError(f"step must be 0 (the scenario's) or in {STEP_RANGE_M[0]:g}..{STEP_RANGE_M[1]:g} m, "
                           f"got {c.step:g}")
-    for name in ("system_id", "component_id"):
+    for name in ("system_id", "component_id", "autopilot_component"):
         if not 1 <= getattr(c, name) <= 255:
             raise ConfigError(f"{name} must be in 1..255, got {getattr(c, name)}")
     if c.system_id in c.vehicles:

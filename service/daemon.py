@@ -513,6 +513,10 @@ class Service:
         others += "".join(f" (frames of component {', '.join(map(str, vehicles[v]['other_components']))} of system "
                           f"{v} come, none of them its autopilot's)" for v in waiting
                           if vehicles.get(v, {}).get("other_components"))
+        others += "".join(f" (component {c} of system {v} heartbeats as an autopilot: autopilot_component = {c} "
+                          "if it is the vehicle's)" for v in waiting for c in vehicles.get(v, {}).get("other_autopilots", ()))
+        others += "".join(f" (vehicle {v}'s heartbeat says {vehicles[v]['not_rover']}: the service drives ArduPilot "
+                          "Rovers only)" for v in waiting if vehicles.get(v, {}).get("not_rover"))
         return (f"waiting for the heartbeat of vehicle{'s' if len(waiting) > 1 else ''} "
                 f"{', '.join(map(str, waiting))} on {', '.join(keys.mavlink_out(p, v) for v in waiting)}{others}; "
                 f"zenoh {self.zenoh_where}; connected to {len(info.peers_zid())} peer(s), "
@@ -683,12 +687,16 @@ class Service:
                 self._behind_since, self._caught_up = None, time.monotonic()
 
     def _on_mavlink(self, vehicle: int, msg: Any) -> None:
-        """A message of ``vehicle``'s link: its autopilot's heartbeat is noted as heard now,
-        before it queues, so a heartbeat waiting behind a burst of bearings still keeps the
-        link alive (ServiceCore.tick); then it goes to the worker like every input."""
-        if msg.get_type() == "HEARTBEAT" and autopilot.from_autopilot(msg, vehicle):
-            self._heard[vehicle] = time.monotonic()
-        self._enqueue(("mavlink", vehicle, msg, self.links[vehicle].late))
+        """A message of ``vehicle``'s link, stamped with its arrival (monotonic s) before it
+        queues: its autopilot's heartbeat is noted as heard then, so a heartbeat waiting
+        behind a burst of bearings still keeps the link alive (ServiceCore.tick); then it goes
+        to the worker like every input, with its stamp (the vehicle's state is judged on when
+        its messages came, not on when a worker behind on its input took them)."""
+        arrived = time.monotonic()
+        if msg.get_type() == "HEARTBEAT" and autopilot.from_autopilot(msg, vehicle, self.config.autopilot_component) \
+                and autopilot.not_rover(msg) is None:   # what the worker takes as its heartbeat (handle_mavlink)
+            self._heard[vehicle] = arrived
+        self._enqueue(("mavlink", vehicle, msg, self.links[vehicle].late, arrived))
 
     def _on_station(self, vehicle: int, msg: Any) -> None:
         """Another node's message to ``vehicle``: only those that drive it go to the worker."""
@@ -827,7 +835,7 @@ class Service:
             if kind == "bearing":
                 core.handle_bearing_payload(item[1], item[2], now, received=item[3], attachment=item[4])
             elif kind == "mavlink":
-                core.handle_mavlink(item[1], item[2], now, late=item[3])
+                core.handle_mavlink(item[1], item[2], now, late=item[3], arrived=item[4])
             elif kind == "station":
                 core.handle_other_station(item[1], item[2])
             elif kind == "query":

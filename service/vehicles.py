@@ -204,7 +204,9 @@ class VehicleState:
     phase: Phase = Phase.IDLE
     control: Control = Control.SERVICE
     control_reason: str = ""
-    hb_wall: float | None = None
+    hb_wall: float | None = None     # clock s the worker took its autopilot's last heartbeat
+    #: clock s that heartbeat arrived (the transport's stamp; when it was taken where nothing stamps it)
+    hb_heard: float | None = None
     #: the arrival (the transport's stamp) of the last heartbeat before its link was judged lost
     lost_heard: float | None = None
     mode: int | None = None
@@ -278,7 +280,7 @@ class VehicleState:
     #: the vehicle had reported a destination before the outage the gate waits after: it streams
     #: them, so none at all once it is back means it has none (its GUIDED was entered again)
     gate_expects_report: bool = False
-    mission_requests: dict = field(default_factory=dict)   # system -> wall of the vehicle's last MISSION_REQUEST to it
+    mission_requests: dict = field(default_factory=dict)   # system -> arrival of the vehicle's last MISSION_REQUEST to it
     steps: int = 0
     last_bearing_time: float = -math.inf
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
@@ -289,7 +291,7 @@ class VehicleState:
     #: a resume left for later (VehicleControl._retry_withheld): a restored target before live
     #: telemetry, or one the report gate holds back
     resume_pending: bool = False
-    back_since: float | None = None  # wall of the first of the samples on a restarted clock
+    back_since: float | None = None  # arrival (clock s) of the first of the samples on a restarted clock
     #: a change the service did not make that looks like a boot (disarmed, out of GUIDED, in a
     #: heartbeat after BOOT_SILENCE s without one or with its telemetry behind its newest):
     #: (the reason it is its operator's if it is not a reboot, wall s); judged by its clock
@@ -297,7 +299,7 @@ class VehicleState:
     boot_like: tuple[str, float] | None = None
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
-    #: wall s of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
+    #: arrivals (clock s) of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
     interleaved: deque = field(default_factory=lambda: deque(maxlen=TWO_CLOCKS_TIMES))
     two_clocks_wall: float | None = None   # wall s its telemetry was last seen on two clocks
     bearings_missed: int = 0          # its bearings lost in transit that its sensor's cache no longer held
@@ -310,6 +312,11 @@ class VehicleState:
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
     #: components on its system id that are not its autopilot (VehicleControl._other_component)
     other_components: set = field(default_factory=set)
+    #: of those, the components whose heartbeat says it is an autopilot's (not the configured
+    #: ``autopilot_component``: a PX4 with another MAV_COMP_ID, a second autopilot, a spoof)
+    other_autopilots: set = field(default_factory=set)
+    #: why its autopilot's last heartbeat was none of an ArduPilot Rover's (autopilot.not_rover), None: it was
+    not_rover: str | None = None
     _prune_at: int = 4096
     #   (pruned to the reorder window: anything older is refused as out of order anyway)
     #: (x, y) believed at each of its newest HOT_ROWS poses, oldest first (the journal's
@@ -481,6 +488,7 @@ class VehicleState:
             "poses": len(self.pose_times) if self.pose_times is not None else 0,
             "origin": None if self.origin is None else list(self.origin),
             "other_systems": sorted(self.other_systems), "other_components": sorted(self.other_components),
+            "other_autopilots": sorted(self.other_autopilots), "not_rover": self.not_rover,
             "configure_commands": self.configure_commands, "moves_without_bearing": self.blind_moves,
             "status_text": self.status_text,
         }
@@ -496,16 +504,27 @@ class VehicleControl:
         (:attr:`ServiceCore.heard`, made before the heartbeat queues, whatever the backlog),
         or when the worker took it where nothing stamps it (a core driven directly); None
         before the worker has taken one. The link's liveness and ``heartbeat_age`` alike."""
-        return None if vs.hb_wall is None else self.heard.get(vs.vehicle, vs.hb_wall)
+        return None if vs.hb_wall is None else self.heard.get(vs.vehicle, vs.hb_heard)
 
-    def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False) -> None:
+    def _send_command(self, vs: VehicleState, cmd: autopilot.Command) -> None:
+        """Send ``cmd`` to the vehicle's autopilot (system ``vs.vehicle``, ``autopilot_component``)."""
+        self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd, self.config.autopilot_component))
+
+    def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False,
+                       arrived: float | None = None) -> None:
         """A parsed MAVLink message from ``vehicle``'s link: counted by type, then its
         telemetry value (bridges.autopilot.decode) drives the vehicle's state. ``late``: the
         frame was sent well before it came (:attr:`MavlinkLink.late`: after an outage the
         outage's frames come first, oldest first, from the vehicle's cache or queued on the
         way); the vehicle is judged on it in order, but configured and commanded again only
         once its frames are live (a GUIDED early in the burst is not its state now when an
-        operator's MANUAL follows in it)."""
+        operator's MANUAL follows in it). ``arrived``: clock s the transport delivered it
+        (service.daemon stamps each before it queues; None: ``now``, nothing stamped it).
+        Whatever is judged from the time between two of the vehicle's messages (a silence
+        before a heartbeat, how long its telemetry stays behind) is judged on their arrivals:
+        a worker that stalled, then took what queued meanwhile at once, does not stretch or
+        squeeze the vehicle's own timing."""
+        arrived = now if arrived is None else arrived
         vs = self.vehicles.get(vehicle)
         if vs is None:
             self.counters["mavlink.unknown_vehicle"] += 1
@@ -515,24 +534,30 @@ class VehicleControl:
             if len(vs.other_systems) < MAX_OTHER_SYSTEMS:   # shown while the service waits for it
                 vs.other_systems.add(msg.get_srcSystem())
             return
-        if not autopilot.from_autopilot(msg, vehicle):
+        if not autopilot.from_autopilot(msg, vehicle, self.config.autopilot_component):
             self._other_component(vs, msg)
             return
+        if msg.get_type() == "HEARTBEAT":
+            why = autopilot.not_rover(msg)
+            if why is not None:
+                self._not_rover(vs, why)
+                return
+            vs.not_rover = None
         vs.catching_up = late
         if late:
             self.counters["mavlink.late"] += 1
         self.counters[f"mavlink.{msg.get_type()}"] += 1
         tm = autopilot.decode(msg)
         if isinstance(tm, Heartbeat):
-            self._on_heartbeat(vs, tm, now)
+            self._on_heartbeat(vs, tm, now, arrived)
         elif isinstance(tm, LocalPosition):
-            self._on_position(vs, tm, now)
+            self._on_position(vs, tm, now, arrived)
         elif isinstance(tm, Attitude):
             if vs.link != Link.REBOOTED and tm.time < vs.newest_time - ATTITUDE_CLOCK_BACK:
                 # its clock far behind its position's: ArduPilot sends ATTITUDE from its boot, but
                 # LOCAL_POSITION_NED only once its EKF has an origin, so a reboot shows here first
                 self.counters["mavlink.attitude_clock_back"] += 1
-                self._clock_back(vs, tm.time, now)
+                self._clock_back(vs, tm.time, now, arrived)
             if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:
                 vs.yaw = tm.yaw
                 vs.attitude_seen = True
@@ -566,9 +591,9 @@ class VehicleControl:
             self._on_reported_target(vs, tm, now)
         elif isinstance(tm, MissionRequest):
             if tm.target_system in vs.mission_requests or len(vs.mission_requests) < MAX_OTHER_SYSTEMS:
-                vs.mission_requests[tm.target_system] = now
+                vs.mission_requests[tm.target_system] = arrived
         elif isinstance(tm, MissionAck):
-            self._on_mission_ack(vs, tm, now)
+            self._on_mission_ack(vs, tm, arrived)
         elif isinstance(tm, SystemTime):
             if tm.unix > 0 and math.isfinite(tm.unix):
                 # time_boot_ms is floored to the ms, so every sample's unix - boot is at or
@@ -584,6 +609,20 @@ class VehicleControl:
             log.debug("vehicle %d: %s", vehicle, tm.text)
             vs.status_text = tm.text   # e.g. ArduPilot's "PreArm: ..." while it refuses to arm
 
+    def _not_rover(self, vs: VehicleState, why: str) -> None:
+        """Its autopilot's heartbeat is none of an ArduPilot Rover's (:func:`autopilot.not_rover`:
+        PX4, a Copter or a Plane, no custom mode): the service would read its mode wrong and
+        command another mode than it means (its GUIDED, 15, is a Copter's AUTOTUNE), so the
+        heartbeat is not taken (nor counted as heard: a vehicle that sends only such is never
+        commanded, and one that was is lost). Counted (``mavlink.not_rover``), refused on
+        diagnostics once a reason, named by health (:attr:`VehicleState.not_rover`)."""
+        self.counters["mavlink.not_rover"] += 1
+        if vs.not_rover != why:
+            vs.not_rover = why
+            self.reject("mavlink", f"vehicle {vs.vehicle}: its autopilot's HEARTBEAT says {why}: the service reads "
+                                   "and commands ArduPilot Rover's modes (GUIDED = 15), so it is not taken and "
+                                   "nothing is sent to it")
+
     def _other_component(self, vs: VehicleState, msg: Any) -> None:
         """A message on the vehicle's system id that is not its autopilot's
         (:func:`autopilot.from_autopilot`: a companion computer, a gimbal, a camera, a ground
@@ -592,17 +631,31 @@ class VehicleControl:
         autopilot): nothing of the vehicle's state is taken from it. Counted
         (``mavlink.other_component``); the first of each component is refused with its
         reason on diagnostics, and the component shown in ``service/state``
-        (``other_components``)."""
+        (``other_components``); a component whose heartbeat says it is an autopilot's, once
+        more, with the ``autopilot_component`` that would make it the vehicle's
+        (``other_autopilots``)."""
         self.counters["mavlink.other_component"] += 1
-        comp = msg.get_srcComponent()
+        comp, ours = msg.get_srcComponent(), self.config.autopilot_component
+        if comp != ours and msg.get_type() == "HEARTBEAT" and autopilot.says_autopilot(msg) \
+                and comp not in vs.other_autopilots and len(vs.other_autopilots) < MAX_OTHER_SYSTEMS:
+            # an autopilot on another component: a PX4 whose MAV_COMP_ID is not the configured
+            # one, or a second autopilot, or a companion that claims to be one: said once, with
+            # the setting that makes it the vehicle's if it is (never taken on its word)
+            vs.other_autopilots.add(comp)
+            if len(vs.other_components) < MAX_OTHER_SYSTEMS:
+                vs.other_components.add(comp)
+            self.reject("mavlink", f"vehicle {vs.vehicle}: a HEARTBEAT of an autopilot (type {msg.type}, autopilot "
+                                   f"{msg.autopilot}) on component {comp}, not autopilot_component {ours}: not taken "
+                                   f"as the vehicle's; if it is its autopilot, set autopilot_component = {comp}")
+            return
         if comp in vs.other_components or len(vs.other_components) >= MAX_OTHER_SYSTEMS:
             return
         vs.other_components.add(comp)
-        if comp == autopilot.AUTOPILOT_COMPONENT:
+        if comp == ours:
             why = (f"a HEARTBEAT of component {comp} that is no autopilot's (type {msg.type}, autopilot "
                    f"{msg.autopilot}): not taken as the vehicle's")
         else:
-            why = (f"{msg.get_type()} of component {comp}, not its autopilot's ({autopilot.AUTOPILOT_COMPONENT}): "
+            why = (f"{msg.get_type()} of component {comp}, not its autopilot's ({ours}): "
                    "that component's messages are not taken as the vehicle's state")
         self.reject("mavlink", f"vehicle {vs.vehicle}: {why}")
 
@@ -617,7 +670,8 @@ class VehicleControl:
         self._taken_by_station(vs, f"system {msg.get_srcSystem()} sent it {what}")
 
     def _on_mission_ack(self, vs: VehicleState, ack: MissionAck, now: float) -> None:
-        """A MISSION_ACK the vehicle sent another system: accepting a mission item it never
+        """A MISSION_ACK the vehicle sent another system, arrived at ``now`` (clock s; its
+        MISSION_REQUESTs' arrivals are kept): accepting a mission item it never
         asked for is a guided waypoint ("fly to here": MISSION_ITEM_INT current = 2, as
         MAVProxy, Mission Planner and QGroundControl send it over their own link), a
         takeover. The ack that ends a mission upload follows the vehicle's MISSION_REQUESTs
@@ -731,21 +785,21 @@ class VehicleControl:
                 continue
             vs.origin_wall, vs.origin_requests, vs.origin_asked = now, vs.origin_requests + 1, True
             self.counters["command.request_origin"] += 1
-            self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle,
-                                                       RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)))
+            self._send_command(vs, RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN))
 
-    def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float) -> None:
+    def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float, arrived: float) -> None:
+        """The autopilot's heartbeat, taken at ``now``, that arrived at ``arrived`` (clock s)."""
         vehicle = vs.vehicle
-        arrived = self.heard.get(vehicle)
-        if vs.link == Link.LOST and arrived is not None and vs.lost_heard is not None and arrived <= vs.lost_heard:
+        if vs.link == Link.LOST and vs.lost_heard is not None and arrived <= vs.lost_heard:
             # it arrived before the verdict and queued behind a backlog: not the link back, and
             # its mode is not taken either (the heartbeat that brings the link back is judged
             # against the mode known before the loss, as after any outage)
             self.counters["vehicle.heartbeat_before_lost"] += 1
             return
-        # an autopilot is silent while it boots: only a heartbeat after a silence can be its first
-        silent = vs.hb_wall is None or now - vs.hb_wall > BOOT_SILENCE
-        vs.hb_wall = now
+        # an autopilot is silent while it boots: only a heartbeat that arrived after a silence
+        # can be its first (not one that came in its steady rhythm while the worker was stuck)
+        silent = vs.hb_heard is None or arrived - vs.hb_heard > BOOT_SILENCE
+        vs.hb_wall, vs.hb_heard = now, arrived
         if vs.origin_wall is None:
             vs.origin_wall = now
         # the first heartbeat after a restart of ours is judged against what the journal says
@@ -848,7 +902,7 @@ class VehicleControl:
         if vs.link == Link.CONFIGURING:
             self._configure(vs, now)
 
-    def _on_position(self, vs: VehicleState, pos: LocalPosition, now: float) -> None:
+    def _on_position(self, vs: VehicleState, pos: LocalPosition, now: float, arrived: float) -> None:
         vehicle = vs.vehicle
         if vs.link == Link.REBOOTED:
             self.counters["mavlink.telemetry_after_reboot"] += 1
@@ -872,14 +926,14 @@ class VehicleControl:
         vs.position_refused = None
         if t < vs.newest_time:
             self.counters["mavlink.telemetry_out_of_order"] += 1
-            self._clock_back(vs, t, now)
+            self._clock_back(vs, t, now, arrived)
             return
         if vs.telemetry and vs.link != Link.LOST and t > vs.telemetry_time + MAX_TELEMETRY_JUMP:
             self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED time {t:.3f} s jumps "
                                    f"{t - vs.telemetry_time:.0f} s ahead")
             return
         if vs.back_since is not None:
-            self._went_on_after_falling_behind(vs, now)
+            self._went_on_after_falling_behind(vs, arrived)
         vs.back_since, vs.back_count = None, 0
         vs.telemetry.append((t, x, y))
         if vs.boot_like is not None:   # its clock went on: no reboot, someone else's change
@@ -936,8 +990,9 @@ class VehicleControl:
             self._operator_takeover(vs, reason)
 
     def _went_on_after_falling_behind(self, vs: VehicleState, now: float) -> None:
-        """Its telemetry is in order again after samples behind the newest. Again and again
-        (TWO_CLOCKS_TIMES within TWO_CLOCKS_WINDOW s) it is two clocks on one key: a second
+        """Its telemetry is in order again after samples behind the newest (the sample that
+        shows it arrived at ``now``). Again and again (TWO_CLOCKS_TIMES within TWO_CLOCKS_WINDOW
+        s of their arrivals) it is two clocks on one key: a second
         autopilot with the same SYSID_THISMAV, whose heartbeats (MANUAL, disarmed) also pause
         the vehicle by its operator. Health names it while it lasts (warned and counted once
         an episode)."""
@@ -967,18 +1022,18 @@ class VehicleControl:
         for b, unix_time in early:
             self._check_bearing(vs, b, now, unix_time)
 
-    def _clock_back(self, vs: VehicleState, t: float, now: float) -> None:
+    def _clock_back(self, vs: VehicleState, t: float, now: float, arrived: float) -> None:
         """A telemetry sample behind the newest: reordered, re-delivered (a burst, after a
         restart), or the vehicle's clock restarted. Only samples that keep coming behind for
-        REBOOT_CONFIRM s of wall time (and REBOOT_SAMPLES of them, none in order between:
+        REBOOT_CONFIRM s of their arrivals (and REBOOT_SAMPLES of them, none in order between:
         a live stream is never that far out of order) are a reboot: then the vehicle's
         clock, and with it its poses and bearings, can no longer be tied to its track, and
         after a reboot an autopilot may also have a new local origin. The vehicle leaves the
         mission (:meth:`_rebooted`)."""
         if vs.back_since is None:
-            vs.back_since, vs.back_count = now, 0
+            vs.back_since, vs.back_count = arrived, 0
         vs.back_count += 1
-        if vs.back_count >= REBOOT_SAMPLES and now - vs.back_since >= REBOOT_CONFIRM:
+        if vs.back_count >= REBOOT_SAMPLES and arrived - vs.back_since >= REBOOT_CONFIRM:
             self._rebooted(vs, t, now)
 
     def _rebooted(self, vs: VehicleState, t: float, now: float) -> None:
@@ -1044,10 +1099,10 @@ class VehicleControl:
         if vs.mode != GUIDED:
             self.counters["command.set_mode"] += 1
             vs.guided_asked = True
-            self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, SetMode(GUIDED)))
+            self._send_command(vs, SetMode(GUIDED))
         else:
             self.counters["command.arm"] += 1
-            self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, Arm(True)))
+            self._send_command(vs, Arm(True))
 
     def _report_gate_open(self, vs: VehicleState, now: float) -> bool:
         """No wait for the vehicle's reported destination (:attr:`VehicleState.report_gate`)
@@ -1234,7 +1289,7 @@ class VehicleControl:
         vs.journaled_link = "own-change"
         vs.own_change = (cmd.mode, None, now) if isinstance(cmd, SetMode) else (None, cmd.arm, now)
         vs.guided_asked = False   # its own HOLD (or disarm) supersedes a GUIDED it asked for
-        self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd))
+        self._send_command(vs, cmd)
         vs.link = Link.CONFIGURING
 
     def _hold_for_bearings(self, vs: VehicleState, now: float) -> None:
@@ -1336,5 +1391,6 @@ class VehicleControl:
         self.counters["command.target_resent" if resend else "command.target"] += 1
         stamp = int(1000 * (vs.telemetry_time if vs.telemetry else 0.0))
         vs.expect_target(x, y, now)
-        self.out.send(vs.vehicle, autopilot.position_target(vs.vehicle, x, y, stamp))   # encode(GoTo(x, y, stamp))
+        # encode(GoTo(x, y, stamp))
+        self.out.send(vs.vehicle, autopilot.position_target(vs.vehicle, x, y, stamp, self.config.autopilot_component))
         self.out.commands_sent()

@@ -51,6 +51,8 @@ def default_params(scenario: Scenario, vehicle: int) -> list[Param]:
     speed = float(scenario.step) / 0.1
     return [
         Param("SYSID_THISMAV", vehicle, _INT16, 1, 255, "MAVLink system id (takes effect on restart)"),
+        Param("MAV_COMP_ID", 1, _INT16, 1, 255, "MAVLink component id of the autopilot, read at start (PX4's "
+              "parameter; ArduPilot's autopilot is always 1)"),
         Param("SYSID_MYGCS", 255, _INT16, 1, 255, "system id of the ground station whose heartbeat the failsafe watches"),
         Param("SYSID_ENFORCE", 0, _INT8, 0, 1, "1 = accept commands only from SYSID_MYGCS"),
         Param("FRAME_CLASS", 1, _INT8, 0, 3, "1 = Rover"),

@@ -90,7 +90,9 @@ class Rover(RoverMotion):
         #: the next reboot, as on ArduPilot.
         self.system = int(self.params["SYSID_THISMAV"])
         # encoder used only to build message objects; transports pack them with their own seq
-        self._mav = M.MAVLink(None, srcSystem=self.system, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
+        #: the MAVLink component id of its autopilot: MAV_COMP_ID at start (PX4's; 1, ArduPilot's, by default)
+        self.component = int(self.params["MAV_COMP_ID"])
+        self._mav = M.MAVLink(None, srcSystem=self.system, srcComponent=self.component)
         self.transports: list[Transport] = []
         self.rejected_sysid = 0
 
@@ -373,7 +375,7 @@ class Rover(RoverMotion):
     def _for_me(self, msg: Any) -> bool:
         ts = getattr(msg, "target_system", 0)
         tc = getattr(msg, "target_component", 0)
-        return ts in (0, self.system) and tc in (0, M.MAV_COMP_ID_AUTOPILOT1)
+        return ts in (0, self.system) and tc in (0, self.component)
 
     def handle(self, msg: Any, wall: float) -> None:
         """Process one received MAVLink message (pymavlink object); never raises on bad content."""

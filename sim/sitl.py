@@ -137,12 +137,13 @@ class SitlVehicle:
     def _open(self) -> None:
         rover, cfg = self.rover, self.config
         for device in cfg.udp:
-            t = MavutilTransport(device, rover.system, self.deliver, signing=self.signing)
+            t = MavutilTransport(device, rover.system, self.deliver, signing=self.signing, component=rover.component)
             self._owned.append(t)
             rover.transports.append(t)
         rover.transports.extend(self._extra_transports)
         if self.session is not None:
-            z = ZenohTransport(self.session, cfg.vehicle, self.deliver, system=rover.system, prefix=cfg.prefix, signing=self.signing)
+            z = ZenohTransport(self.session, cfg.vehicle, self.deliver, system=rover.system, prefix=cfg.prefix,
+                               signing=self.signing, component=rover.component)
             self._owned.append(z)
             rover.transports.append(z)
             # cached, so a service that was down (or cut off) when a bearing was taken gets it

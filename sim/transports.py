@@ -45,18 +45,19 @@ Inbox = Callable[[Any], None]
 class MavutilTransport:
     """A pymavlink ``mavutil`` connection (``udpout:``, ``udpin:``, ``tcp:``, ``tcpin:`` ...).
 
-    Frames are MAVLink 2 (ardupilotmega dialect) from ``source_system``/component 1. A
+    Frames are MAVLink 2 (ardupilotmega dialect) from ``source_system``/``component``. A
     reader thread hands every parsed message to ``deliver``.
     """
 
-    def __init__(self, device: str, source_system: int, deliver: Inbox, signing: Any = None) -> None:
+    def __init__(self, device: str, source_system: int, deliver: Inbox, signing: Any = None,
+                 component: int = M.MAV_COMP_ID_AUTOPILOT1) -> None:
         try:
             conn = mavutil.mavlink_connection(device, source_system=source_system,
-                                              source_component=M.MAV_COMP_ID_AUTOPILOT1, autoreconnect=True)
+                                              source_component=component, autoreconnect=True)
         except (OSError, ValueError) as exc:
             raise TransportError(f"cannot open MAVLink connection {device!r}: {exc}") from exc
         # MAVLink 2 on this connection only, without flipping mavutil's process-wide dialect
-        conn.mav = M.MAVLink(conn, srcSystem=source_system, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
+        conn.mav = M.MAVLink(conn, srcSystem=source_system, srcComponent=component)
         conn.mav.robust_parsing = True
         conn.WIRE_PROTOCOL_VERSION = "2.0"
         conn.first_byte = False
@@ -118,12 +119,12 @@ class ZenohTransport:
     """MAVLink over Zenoh through :class:`robustloc.bridges.mavlink_link.MavlinkLink` (vehicle side)."""
 
     def __init__(self, session: Any, vehicle: int, deliver: Inbox, *, system: int | None = None,
-                 prefix: str = "robustloc", signing: Any = None) -> None:
-        """``vehicle``: the key the frames go on; ``system``: their MAVLink system id
-        (default ``vehicle``)."""
+                 prefix: str = "robustloc", signing: Any = None, component: int = M.MAV_COMP_ID_AUTOPILOT1) -> None:
+        """``vehicle``: the key the frames go on; ``system``, ``component``: their MAVLink
+        system id (default ``vehicle``) and component id (the autopilot's)."""
         self.link = MavlinkLink(session, vehicle, side="vehicle", prefix=prefix,
                                 source_system=vehicle if system is None else system,
-                                source_component=M.MAV_COMP_ID_AUTOPILOT1, signing=signing, recv_queue=False)
+                                source_component=component, signing=signing, recv_queue=False)
         self.link.add_callback(deliver)
 
     def __repr__(self) -> str:

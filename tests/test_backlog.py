@@ -394,3 +394,73 @@ def test_state_ages_the_heartbeat_from_its_arrival_not_from_when_a_stuck_worker_
     assert v["link"] in ("configuring", "ready") and svc._heard[1] == arrived, (v, arrived)   # not lost
     # the snapshot was made after the worker took it (took >= resumed) and after it arrived
     assert v["heartbeat_age"] >= resumed - arrived > silence, (v["heartbeat_age"], resumed - arrived, took - arrived)
+
+
+def test_an_operators_manual_in_the_steady_heartbeat_taken_after_a_worker_stall_pauses_at_once(tmp_path):
+    """Vehicle 1 over real Zenoh (pymavlink codec), ready in GUIDED; the worker takes its
+    GUIDED heartbeat, then sticks on its journal writer (SIGSTOP) for over 2 s, while the
+    next heartbeat of its 1 Hz rhythm says MANUAL, disarmed (an operator). Once the worker
+    runs again it takes that heartbeat 2 s after its predecessor, but it arrived 1 s after
+    it: no silence, no boot, the vehicle is its operator's at once (not boot-like, waiting
+    for its clock)."""
+    import os
+    import signal
+
+    pair = open_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=0, candidates=36, journal=str(tmp_path / "j.db"),
+                           heartbeat_timeout=60.0, bearing_timeout=3600.0)
+    link = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
+    t_ms = [1000]
+
+    def heartbeat(mode: int, armed: bool) -> float:
+        link.send(link.mav.heartbeat_encode(10, 3, 1 | (128 if armed else 0), mode, 4))
+        return time.monotonic()
+
+    def position() -> None:
+        t_ms[0] += 100
+        link.send(link.mav.local_position_ned_encode(t_ms[0], 0.0, -0.5, 0, 0, 0, 0))
+
+    try:
+        with Service(config, session=pair.a) as svc:
+            vs, c = svc.core.vehicles[1], svc.core.counters
+            link.send(link.mav.attitude_encode(t_ms[0], 0, 0, 0.0, 0, 0, 0))
+            deadline = time.monotonic() + 20
+            while vs.link != "ready" and time.monotonic() < deadline:
+                heartbeat(15, True)
+                position()
+                wait_until(lambda: vs.link == "ready", 0.3)
+            assert vs.link == "ready", vs.link
+            pid = svc.journal.writer_pid
+            for _attempt in range(5):   # the stall must start within a second of the GUIDED heartbeat
+                settled = heartbeat(15, True)
+                assert wait_until(lambda: vs.hb_wall >= settled and svc._queue.empty(), 10)
+                os.kill(pid, signal.SIGSTOP)
+                try:
+                    guided = heartbeat(15, True)
+                    if not wait_until(lambda: vs.hb_wall >= guided, 2):
+                        continue   # the worker was writing (the journal): it stuck before taking it
+                    # a config change is journaled before it applies: the worker waits on the writer
+                    pair.b.get(keys.service_queryable("robustloc", "config"), payload=b'{"candidates": 90}',
+                               timeout=1.0)
+                    assert wait_until(lambda: time.monotonic() - svc._alive > 0.3, 10), "the worker did not stick"
+                    if time.monotonic() - guided > 1.2:
+                        continue   # a loaded machine took too long: the next heartbeat would follow a silence
+                    manual = heartbeat(0, False)   # the operator's, 1 s after the last at most
+                    position()
+                    assert wait_until(lambda: time.monotonic() - max(svc._alive, guided) > 2.0, 10)
+                    taken = vs.hb_wall
+                    break
+                finally:
+                    os.kill(pid, signal.SIGCONT)
+                    assert wait_until(lambda: svc._queue.empty() and time.monotonic() - svc._alive < 0.3, 20)
+            else:
+                pytest.fail("the worker never stuck within a second of a heartbeat")
+            assert wait_until(lambda: vs.control == "paused-by-operator", 10), (vs.control, vs.boot_like)
+            assert taken < guided + 0.5 and vs.hb_wall - taken > 2.0 and manual - guided <= 1.2
+            boot_like, reason = c.get("vehicle.boot_like_change", 0), vs.control_reason
+    finally:
+        link.close()
+        pair.b.close()
+        pair.a.close()
+    assert boot_like == 0, "an operator's change in the steady heartbeat was judged as a boot"
+    assert reason == "left GUIDED/armed (mode 0, armed False) without a command of the service", reason

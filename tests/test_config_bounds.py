@@ -36,3 +36,15 @@ def test_both_ends_of_a_durations_range_are_accepted_and_zero_only_where_it_mean
         assert getattr(ServiceConfig(**{name: 0.0}), name) == 0.0
     with pytest.raises(ConfigError, match=name):
         ServiceConfig(**{name: -1.0})
+
+
+@pytest.mark.parametrize("value", [0, 256, -1])
+def test_an_autopilot_component_past_1_to_255_is_one_line_and_writes_nothing(tmp_path, capsys, value):
+    (tmp_path / "service.toml").write_text(f"[service]\nautopilot_component = {value}\n")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    code = main(["serve", "--config", str(tmp_path / "service.toml"), "--journal", str(tmp_path / "j.db")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and f"autopilot_component must be in 1..255, got {value}" in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert ServiceConfig(autopilot_component=1).autopilot_component == 1
+    assert ServiceConfig(autopilot_component=255).autopilot_component == 255

@@ -501,3 +501,61 @@ def test_a_manual_and_disarm_while_the_link_was_lost_pause_the_sitl_rover_once_i
     finally:
         station.close()
         rig.close()
+
+
+def _frame(rig: Rovers, v: int, m):
+    """``m`` from vehicle ``v`` through pymavlink's codec, as the transport hands it over."""
+    return mavlink2.MAVLink(None, v, 1).parse_buffer(bytes(m.pack(rig.mav[v])))[0]
+
+
+def test_a_heartbeat_is_judged_boot_like_by_its_arrival_after_a_silence_not_by_a_stalled_worker(tmp_path):
+    """An operator's MANUAL and disarm in the vehicle's steady 1 Hz heartbeat, taken by a
+    worker that stalled 3 s before it took it: the heartbeat came 1 s after the last, no
+    silence, so the vehicle is its operator's at once (nothing waits for its clock). The
+    same heartbeat after a real silence of its arrivals is boot-like, taken at once or not."""
+    rig = Rovers(tmp_path, vehicles=(1, 2))
+    try:
+        for _ in range(4):
+            for v in (1, 2):
+                rig.step(v)
+        c = rig.core.counters
+        for v in (1, 2):
+            rig.core.handle_mavlink(v, _frame(rig, v, rig.mav[v].heartbeat_encode(10, 3, 1 | 128, GUIDED, 4)),
+                                    rig.now, arrived=rig.now)
+        t0 = rig.now
+        manual = {v: _frame(rig, v, rig.mav[v].heartbeat_encode(10, 3, 1, MANUAL, 4)) for v in (1, 2)}
+        rig.now = t0 + 4.0                         # the worker takes it 3 s after it came
+        rig.core.handle_mavlink(1, manual[1], rig.now, arrived=t0 + 1.0)
+        v1 = rig.core.vehicles[1]
+        assert v1.control == "paused-by-operator" and v1.boot_like is None, (v1.control, v1.boot_like)
+        assert v1.control_reason == "left GUIDED/armed (mode 0, armed False) without a command of the service"
+        assert c.get("vehicle.boot_like_change", 0) == 0
+        # vehicle 2's came after 2 s of silence (taken at once): what a boot looks like, judged by its clock
+        rig.core.handle_mavlink(2, manual[2], rig.now, arrived=t0 + 2.0)
+        v2 = rig.core.vehicles[2]
+        assert v2.boot_like is not None and v2.control == "service" and c["vehicle.boot_like_change"] == 1
+    finally:
+        rig.journal.close()
+
+
+def test_telemetry_behind_its_newest_is_a_reboot_by_its_arrivals_not_by_a_stalled_worker(tmp_path):
+    """Three samples of a clock from 0 that arrived within 30 ms (a re-delivered burst), taken
+    one by one by a worker that stalled 1.5 s between them: no reboot (they did not keep
+    coming for REBOOT_CONFIRM s). Samples that arrive behind over REBOOT_CONFIRM s are one."""
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        for _ in range(5):
+            rig.step(1)
+        vs, t = rig.core.vehicles[1], rig.now
+        for k in range(3):
+            rig.now += 1.5
+            rig.core.handle_mavlink(1, _frame(rig, 1, rig.mav[1].local_position_ned_encode(100 * k, 0.1, 0, 0, 0, 0, 0)),
+                                    rig.now, arrived=t + 0.01 * k)
+        assert vs.link == "ready" and rig.core.counters.get("vehicle.rebooted", 0) == 0
+        for k in range(3, 6):
+            rig.now += 1.5
+            rig.core.handle_mavlink(1, _frame(rig, 1, rig.mav[1].local_position_ned_encode(100 * k, 0.1, 0, 0, 0, 0, 0)),
+                                    rig.now, arrived=rig.now)
+        assert vs.link == "rebooted" and rig.core.counters["vehicle.rebooted"] == 1
+    finally:
+        rig.journal.close()

@@ -17,6 +17,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 import zenoh
 
+from robustloc.bridges import keys
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.sim.ardupilot import GUIDED
@@ -233,6 +234,50 @@ def test_other_components_on_the_vehicles_system_id_are_never_taken_as_the_vehic
     assert origin is None or abs(origin[0] - 10.0) > 1.0, origin   # the rover's own, if it sent one
     assert status_text != "companion computer up"
     assert math.dist(v["position"], ours.believed[:2]) < 0.05, (v["position"], ours)   # its own position
-    # each component named once, with why (the first of its messages)
+    # each component named once, with why (the first of its messages; for the one whose heartbeat
+    # says it is an autopilot, that heartbeat, with the setting that would make it the vehicle's)
     assert len(reasons) == 5 and all("not taken as the vehicle's" in r for r in reasons), reasons
     assert any("component 1 that is no autopilot's" in r for r in reasons), reasons
+    assert [r for r in reasons if "set autopilot_component" in r] == [
+        "vehicle 1: a HEARTBEAT of an autopilot (type 10, autopilot 3) on component 2, not autopilot_component 1: "
+        "not taken as the vehicle's; if it is its autopilot, set autopilot_component = 2"], reasons
+    assert v["other_autopilots"] == [2] and v["not_rover"] is None, v
+
+
+def test_an_autopilot_on_another_component_is_the_vehicle_only_when_autopilot_component_names_it(tmp_path):
+    """The SITL rover with MAV_COMP_ID 2 (a PX4's changed MAV_COMP_ID, or an autopilot on
+    another component) over real Zenoh: a service with the default autopilot_component (1)
+    takes none of its frames and commands it nothing, and says which setting would make it
+    the vehicle's; with autopilot_component = 2 the mission runs, every command addressed to
+    component 2 (the rover obeys only those)."""
+    pair = open_zenoh_pair()
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=True, params=(("MAV_COMP_ID", 2),)),
+                       session=pair.b)
+    try:
+        with sitl:
+            assert sitl.rover.component == 2
+            config = ServiceConfig(vehicles=(1,), max_steps=5, candidates=36, journal=str(tmp_path / "one.db"))
+            with Service(config, session=pair.a) as svc:
+                hint = "(component 2 of system 1 heartbeats as an autopilot: autopilot_component = 2 if it is the vehicle's)"
+                assert wait_until(lambda: hint in (svc.waiting_report() or ""), 20), svc.waiting_report()
+                c = svc.core.counters
+                assert wait_until(lambda: c["mavlink.other_component"] >= 20, 20), dict(c)
+                vs = svc.core.vehicles[1]
+                assert vs.link == "waiting" and vs.first_position is None and vs.mode is None, vs.link
+                assert not [k for k in c if k.startswith("command.")], dict(c)
+                assert svc.core.health(worker_alive=True)["vehicles_waiting"] == [1]
+            assert not sitl.state().armed and sitl.state().mode_name != "GUIDED", sitl.state()
+            config = ServiceConfig(vehicles=(1,), max_steps=5, candidates=36, journal=str(tmp_path / "two.db"),
+                                   autopilot_component=2)
+            with Service(config, session=pair.a) as svc:
+                assert svc.wait(timeout=90), svc.core.mission_status()
+                state = query_json(pair.b, keys.service_queryable("robustloc", "state"))
+                counters = dict(svc.core.counters)
+            legs = sitl.state().legs_completed
+    finally:
+        pair.b.close()
+        pair.a.close()
+    v = state["vehicles"]["1"]
+    assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {"1": 5}, state["mission"]
+    assert v["control"] == "service" and v["other_components"] == [] and legs >= 5, (v, legs)
+    assert counters.get("mavlink.other_component", 0) == 0 and counters["command.target"] >= 5, counters
