@@ -158,15 +158,13 @@ ROVER_TYPES = frozenset((M.MAV_TYPE_GROUND_ROVER, M.MAV_TYPE_SURFACE_BOAT))
 def not_rover(heartbeat: Any) -> str | None:
     """Why an autopilot's HEARTBEAT is none of an ArduPilot Rover, whose custom modes the
     service reads and commands (GUIDED = 15: on Copter 15 is AUTOTUNE, on PX4 a custom mode
-    is main_mode << 16 | sub_mode << 24): its autopilot not MAV_AUTOPILOT_ARDUPILOTMEGA, its
-    type not in ROVER_TYPES, or its custom mode not enabled (base_mode without
-    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED: custom_mode means nothing); None for a Rover's."""
+    is main_mode << 16 | sub_mode << 24): its autopilot not MAV_AUTOPILOT_ARDUPILOTMEGA, or its
+    type not in ROVER_TYPES; None for a Rover's. (Its base_mode is not looked at: ArduPilot
+    always sets MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.)"""
     if heartbeat.autopilot != M.MAV_AUTOPILOT_ARDUPILOTMEGA:
         return f"autopilot {heartbeat.autopilot} ({_enum_name('MAV_AUTOPILOT', heartbeat.autopilot)}), not ArduPilot"
     if heartbeat.type not in ROVER_TYPES:
         return f"type {heartbeat.type} ({_enum_name('MAV_TYPE', heartbeat.type)}), not a rover or a boat"
-    if not heartbeat.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-        return f"base_mode {heartbeat.base_mode} without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED (no mode it is in)"
     return None
 
 

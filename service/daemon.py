@@ -514,7 +514,8 @@ class Service:
                           f"{v} come, none of them its autopilot's)" for v in waiting
                           if vehicles.get(v, {}).get("other_components"))
         others += "".join(f" (component {c} of system {v} heartbeats as an autopilot: autopilot_component = {c} "
-                          "if it is the vehicle's)" for v in waiting for c in vehicles.get(v, {}).get("other_autopilots", ()))
+                          "if it is the vehicle's)"
+                          for v in waiting for c in vehicles.get(v, {}).get("other_autopilots", ()))
         others += "".join(f" (vehicle {v}'s heartbeat says {vehicles[v]['not_rover']}: the service drives ArduPilot "
                           "Rovers only)" for v in waiting if vehicles.get(v, {}).get("not_rover"))
         return (f"waiting for the heartbeat of vehicle{'s' if len(waiting) > 1 else ''} "

@@ -280,7 +280,8 @@ class VehicleState:
     #: the vehicle had reported a destination before the outage the gate waits after: it streams
     #: them, so none at all once it is back means it has none (its GUIDED was entered again)
     gate_expects_report: bool = False
-    mission_requests: dict = field(default_factory=dict)   # system -> arrival of the vehicle's last MISSION_REQUEST to it
+    #: system -> arrival (clock s) of the vehicle's last MISSION_REQUEST to it
+    mission_requests: dict = field(default_factory=dict)
     steps: int = 0
     last_bearing_time: float = -math.inf
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
@@ -611,7 +612,7 @@ class VehicleControl:
 
     def _not_rover(self, vs: VehicleState, why: str) -> None:
         """Its autopilot's heartbeat is none of an ArduPilot Rover's (:func:`autopilot.not_rover`:
-        PX4, a Copter or a Plane, no custom mode): the service would read its mode wrong and
+        PX4, a Copter or a Plane): the service would read its mode wrong and
         command another mode than it means (its GUIDED, 15, is a Copter's AUTOTUNE), so the
         heartbeat is not taken (nor counted as heard: a vehicle that sends only such is never
         commanded, and one that was is lost). Counted (``mavlink.not_rover``), refused on

@@ -1,8 +1,8 @@
 """The service reads and commands ArduPilot Rover's custom modes (GUIDED = 15, HOLD = 4): a
 vehicle whose autopilot's heartbeat is another's (PX4, whose custom mode packs main and sub
-modes; an ArduPilot Copter, whose 15 is AUTOTUNE and 4 GUIDED; a heartbeat without a custom
-mode) is never commanded, and health, diagnostics and ``serve``'s waiting line say why. The
-vehicle over real Zenoh, its frames through pymavlink's codec; the service as ``serve`` runs it."""
+modes; an ArduPilot Copter, whose 15 is AUTOTUNE and 4 GUIDED) is never commanded, and
+health, diagnostics and ``serve``'s waiting line say why. The vehicle over real Zenoh, its
+frames through pymavlink's codec; the service as ``serve`` runs it."""
 
 from __future__ import annotations
 
@@ -54,10 +54,10 @@ PX4_MANUAL = 1 << 16   # PX4: custom_mode = main_mode << 16 | sub_mode << 24, ma
 
 
 @pytest.mark.parametrize("kind,why", [
-    ((M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_PX4, CUSTOM, PX4_MANUAL), "autopilot 12 (MAV_AUTOPILOT_PX4), not ArduPilot"),
-    ((M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, CUSTOM, 0), "type 2 (MAV_TYPE_QUADROTOR), not a rover or a boat"),
-    ((M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0),
-     "base_mode 0 without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED (no mode it is in)"),
+    ((M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_PX4, CUSTOM, PX4_MANUAL),
+     "autopilot 12 (MAV_AUTOPILOT_PX4), not ArduPilot"),
+    ((M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, CUSTOM, 0),
+     "type 2 (MAV_TYPE_QUADROTOR), not a rover or a boat"),
 ])
 def test_an_autopilot_that_is_no_ardupilot_rover_is_never_commanded_and_the_service_says_why(tmp_path, kind, why):
     pair = open_zenoh_pair()

@@ -549,13 +549,13 @@ def test_telemetry_behind_its_newest_is_a_reboot_by_its_arrivals_not_by_a_stalle
         vs, t = rig.core.vehicles[1], rig.now
         for k in range(3):
             rig.now += 1.5
-            rig.core.handle_mavlink(1, _frame(rig, 1, rig.mav[1].local_position_ned_encode(100 * k, 0.1, 0, 0, 0, 0, 0)),
-                                    rig.now, arrived=t + 0.01 * k)
+            sample = _frame(rig, 1, rig.mav[1].local_position_ned_encode(100 * k, 0.1, 0, 0, 0, 0, 0))
+            rig.core.handle_mavlink(1, sample, rig.now, arrived=t + 0.01 * k)
         assert vs.link == "ready" and rig.core.counters.get("vehicle.rebooted", 0) == 0
         for k in range(3, 6):
             rig.now += 1.5
-            rig.core.handle_mavlink(1, _frame(rig, 1, rig.mav[1].local_position_ned_encode(100 * k, 0.1, 0, 0, 0, 0, 0)),
-                                    rig.now, arrived=rig.now)
+            sample = _frame(rig, 1, rig.mav[1].local_position_ned_encode(100 * k, 0.1, 0, 0, 0, 0, 0))
+            rig.core.handle_mavlink(1, sample, rig.now, arrived=rig.now)
         assert vs.link == "rebooted" and rig.core.counters["vehicle.rebooted"] == 1
     finally:
         rig.journal.close()

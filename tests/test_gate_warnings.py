@@ -27,7 +27,8 @@ INTERVAL = 2.0   # s: GATE_WARNING_INTERVAL for the SITL test (a minute in the s
 FIRST = re.compile(r"^the gate refused most new bearings: the estimate restarted from its records "
                    r"\(estimator\.restarts (\d+); ")
 LATER = re.compile(r"^the gate refused most new bearings: the estimate restarted from its records (\d+) times? "
-                   r"since the last such warning (\d+) s ago \((?:(\d+) warnings? held back; )?estimator\.restarts (\d+)\)$")
+                   r"since the last such warning (\d+) s ago "
+                   r"\((?:(\d+) warnings? held back; )?estimator\.restarts (\d+)\)$")
 
 
 def _gate_lines(records) -> list[logging.LogRecord]:

@@ -251,14 +251,15 @@ def test_an_autopilot_on_another_component_is_the_vehicle_only_when_autopilot_co
     the vehicle's; with autopilot_component = 2 the mission runs, every command addressed to
     component 2 (the rover obeys only those)."""
     pair = open_zenoh_pair()
-    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=True, params=(("MAV_COMP_ID", 2),)),
-                       session=pair.b)
+    sitl = SitlVehicle(PRESETS["paper-2016"],
+                       SitlConfig(vehicle=1, seed=3, lockstep=True, params=(("MAV_COMP_ID", 2),)), session=pair.b)
     try:
         with sitl:
             assert sitl.rover.component == 2
             config = ServiceConfig(vehicles=(1,), max_steps=5, candidates=36, journal=str(tmp_path / "one.db"))
             with Service(config, session=pair.a) as svc:
-                hint = "(component 2 of system 1 heartbeats as an autopilot: autopilot_component = 2 if it is the vehicle's)"
+                hint = ("(component 2 of system 1 heartbeats as an autopilot: autopilot_component = 2 "
+                        "if it is the vehicle's)")
                 assert wait_until(lambda: hint in (svc.waiting_report() or ""), 20), svc.waiting_report()
                 c = svc.core.counters
                 assert wait_until(lambda: c["mavlink.other_component"] >= 20, 20), dict(c)
