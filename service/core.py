@@ -295,7 +295,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         durable = self.journal.append_many_async(batch)
         with gate_restarts_counted():   # said here, by time (:meth:`say_gate_restarts`)
             snap, refused, decisions = self._compute(batch, now)
-        self.say_gate_restarts(now)
+        self.say_gate_restarts(self.clock())   # (the update may have taken a while since now)
         seqs = durable.result()
         self.snapshot_wall = durable.wall
         self.timings["journal_ms"] = self.journal.last_write_ms
