@@ -439,10 +439,12 @@ def test_an_operators_manual_in_the_steady_heartbeat_taken_after_a_worker_stall_
                     guided = heartbeat(15, True)
                     if not wait_until(lambda: vs.hb_wall >= guided, 2):
                         continue   # the worker was writing (the journal): it stuck before taking it
-                    # a config change is journaled before it applies: the worker waits on the writer
+                    # a config change is journaled before it applies: the worker takes it, then waits on the writer
+                    asked = svc._next_query
                     pair.b.get(keys.service_queryable("robustloc", "config"), payload=b'{"candidates": 90}',
                                timeout=1.0)
-                    assert wait_until(lambda: time.monotonic() - svc._alive > 0.3, 10), "the worker did not stick"
+                    assert wait_until(lambda: svc._next_query > asked and not svc._queries
+                                      and time.monotonic() - svc._alive > 0.3, 10), "the worker did not stick"
                     if time.monotonic() - guided > 1.2:
                         continue   # a loaded machine took too long: the next heartbeat would follow a silence
                     manual = heartbeat(0, False)   # the operator's, 1 s after the last at most
