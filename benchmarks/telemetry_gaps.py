@@ -1,22 +1,30 @@
 """A camera measuring while its rover drives, behind a radio link that loses telemetry.
 
     python benchmarks/telemetry_gaps.py [--seconds 300] [--loss 0.05 0.10] [--camera-hz 5 10] [--seed 0]
+        [--telemetry-hz 4] [--seeds 1] [--max-acceleration A]
 
 The service's core runs in this process on a real SQLite journal (a temp folder), fed
 through pymavlink's codec in the order the frames would arrive. The rover drives legs of
 ``--leg`` m (straight, at ``--speed`` m/s, speeding up and braking at ``--accel`` m/s², a
 pause of 0.5 s and a new heading of ±90° at each corner); its LOCAL_POSITION_NED comes at
-4 Hz of its own clock with 3 mm of EKF jitter, each sample lost with probability
+``--telemetry-hz`` (4 Hz: MAVProxy's stream rate; 1 Hz: a stock Rover's ``SRn_POSITION``)
+of its own clock with 3 mm of EKF jitter, each sample lost with probability
 ``--loss`` (independently), arriving 20 ± 10 ms after its time; a camera takes a bearing
 of the source (15, 10) m at ``--camera-hz`` (1° of noise, its sigma said), arriving 30 ms
 after its time. The mission is idle (nothing commanded: the rover drives on its own).
+The service runs with ``--max-acceleration`` (m/s²; the configuration's default if not given).
 
 Per run (each loss x camera rate): bearings taken, refused for a time in a gap of the
 telemetry (``bearing.in_telemetry_gap``), other refusals, seconds health said the gap
 refusals (checked once a second), samples lost, the longest run of samples lost in a
 row, and the placement error of the accepted bearings: the distance from the pose each
 went onto (its journaled belief) to where the rover truly was at its time (m: median,
-95th percentile, largest). Last, one JSON line with every run.
+95th percentile, largest); bearings whose sigma was raised for where they were placed
+(``bearing.sigma_for_placement``) and the median raise; the final estimate's error (m) and
+NEES (its error over its own covariance, chi^2(2) for a consistent estimate: 2 on average).
+With ``--seeds n`` each configuration runs n times (seeds ``--seed`` on) and the line gives
+the sums of the counts, the medians of the errors and the mean NEES. Last, one JSON line
+with every run.
 """
 
 from __future__ import annotations
@@ -36,7 +44,6 @@ from robustloc.service.core import ServiceCore
 from robustloc.service.journal import Journal
 
 SOURCE = (15.0, 10.0)
-TELEMETRY_HZ = 4.0
 JITTER = 0.003              # m, the EKF's noise on each position
 CAMERA_SIGMA = math.radians(1.0)
 GAP_REASON = "stamped in a gap of its telemetry"
@@ -93,12 +100,13 @@ class Drive:
         return np.interp(s, self.corner_arcs, self.corners[:, 0]), np.interp(s, self.corner_arcs, self.corners[:, 1])
 
 
-def events(drive: Drive, seconds: float, loss: float, camera_hz: float, rng: np.random.Generator) -> tuple[list, dict]:
+def events(drive: Drive, seconds: float, loss: float, camera_hz: float, rng: np.random.Generator,
+           telemetry_hz: float = 4.0) -> tuple[list, dict]:
     """(arrival wall s, kind, ...) in arrival order, and the link's losses."""
     out, lost, run, longest = [], 0, 0, 0
-    for k in range(1, int(seconds * TELEMETRY_HZ)):
-        t = k / TELEMETRY_HZ
-        if k > 8 and rng.random() < loss:    # the first two seconds come whole: the vehicle registers
+    for k in range(1, int(seconds * telemetry_hz)):
+        t = k / telemetry_hz
+        if t > 2.0 and rng.random() < loss:    # the first two seconds come whole: the vehicle registers
             lost, run = lost + 1, run + 1
             longest = max(longest, run)
             continue
@@ -117,12 +125,14 @@ def events(drive: Drive, seconds: float, loss: float, camera_hz: float, rng: np.
     return sorted(out, key=lambda e: e[0]), {"lost": lost, "longest_loss_run": longest}
 
 
-def run(seconds: float, loss: float, camera_hz: float, seed: int, folder: Path, **drive_args) -> dict:
+def run(seconds: float, loss: float, camera_hz: float, seed: int, folder: Path, telemetry_hz: float = 4.0,
+        max_acceleration: float | None = None, **drive_args) -> dict:
     rng = np.random.default_rng(seed)
     drive = Drive(seconds, rng, **drive_args)
-    evs, link = events(drive, seconds, loss, camera_hz, rng)
-    config = ServiceConfig(vehicles=(1,), journal=str(folder / f"j-{loss}-{camera_hz}-{seed}.db"), autostart=False,
-                           step=2.0, sigma_floor=0.0)
+    evs, link = events(drive, seconds, loss, camera_hz, rng, telemetry_hz)
+    limits = {} if max_acceleration is None else {"max_acceleration": max_acceleration}
+    config = ServiceConfig(vehicles=(1,), journal=str(folder / f"j-{loss}-{camera_hz}-{telemetry_hz}-{seed}.db"),
+                           autostart=False, step=2.0, sigma_floor=0.0, **limits)
     now = [0.0]
     mav = M.MAVLink(None, srcSystem=1, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
 
@@ -150,20 +160,30 @@ def run(seconds: float, loss: float, camera_hz: float, seed: int, folder: Path, 
         core.tick(now[0] + 1.0)
         core.flush(now[0] + 1.0, force=True)
         beliefs = [journal_pose(e) for e in journal.events(("vehicle", "odometry"))]
-        errors = []
+        errors, raises = [], []
         for e in journal.events(("bearing",)):
             x, y = drive.at(e.payload["time"])
             bx, by = beliefs[e.payload["pose_index"]]
             errors.append(math.hypot(bx - x, by - y))
+            if e.payload["sigma"] > e.payload["sigma_reported"]:
+                raises.append(e.payload["sigma"] / e.payload["sigma_reported"])
         gap = core.counters.get("bearing.in_telemetry_gap", 0)
         errors = np.array(errors) if errors else np.zeros(1)
-        return {"loss": loss, "camera_hz": camera_hz, "seconds": seconds, "bearings": bearings,
+        snap = core.snapshot
+        cov = None if snap is None or snap.source is None else snap.known_cov
+        miss = None if cov is None else np.asarray(snap.source, float) - np.array(SOURCE)
+        return {"loss": loss, "camera_hz": camera_hz, "telemetry_hz": telemetry_hz, "seed": seed,
+                "max_acceleration": config.max_acceleration, "seconds": seconds, "bearings": bearings,
                 "accepted": len(errors), "in_gap_refused": gap,
                 "other_refused": core.counters.get("rejected.bearing", 0) - gap,
+                "sigma_raised": len(raises),
+                "sigma_raise_median": round(float(np.median(raises)), 3) if raises else 1.0,
                 "degraded_s": degraded, **link,
                 "placement_m": {"median": round(float(np.median(errors)), 4),
                                 "p95": round(float(np.percentile(errors, 95)), 4),
-                                "max": round(float(errors.max()), 4)}}
+                                "max": round(float(errors.max()), 4)},
+                "source_error_m": None if miss is None else round(float(np.linalg.norm(miss)), 4),
+                "nees": None if miss is None else round(float(miss @ np.linalg.solve(cov, miss)), 3)}
 
 
 def journal_pose(e) -> tuple[float, float]:
@@ -180,20 +200,44 @@ def main() -> None:
     ap.add_argument("--leg", type=float, default=4.0)
     ap.add_argument("--speed", type=float, default=1.0)
     ap.add_argument("--accel", type=float, default=1.0)
+    ap.add_argument("--telemetry-hz", type=float, nargs="+", default=[4.0])
+    ap.add_argument("--seeds", type=int, default=1)
+    ap.add_argument("--max-acceleration", type=float, default=None)
     args = ap.parse_args()
     runs = []
     with tempfile.TemporaryDirectory() as folder:
-        for loss in args.loss:
-            for hz in args.camera_hz:
-                r = run(args.seconds, loss, hz, args.seed, Path(folder), leg=args.leg, speed=args.speed,
-                        accel=args.accel)
-                runs.append(r)
-                print(f"loss {loss:.0%} camera {hz:g} Hz: {r['in_gap_refused']} of {r['bearings']} bearings "
-                      f"refused in a gap ({r['other_refused']} otherwise), health degraded {r['degraded_s']} s "
-                      f"of {r['seconds']:g}; {r['lost']} samples lost, at most {r['longest_loss_run']} in a row; "
-                      f"placement error median {r['placement_m']['median']} m, 95 % {r['placement_m']['p95']} m, "
-                      f"max {r['placement_m']['max']} m", flush=True)
+        for telemetry_hz in args.telemetry_hz:
+            for loss in args.loss:
+                for hz in args.camera_hz:
+                    rs = [run(args.seconds, loss, hz, seed, Path(folder), telemetry_hz=telemetry_hz,
+                              max_acceleration=args.max_acceleration, leg=args.leg, speed=args.speed,
+                              accel=args.accel) for seed in range(args.seed, args.seed + args.seeds)]
+                    runs += rs
+                    print(summary(rs), flush=True)
     print(json.dumps({"runs": runs}))
+
+
+def summary(rs: list[dict]) -> str:
+    """One line of the runs of one configuration (several seeds: sums, medians, mean NEES)."""
+    r = rs[0]
+
+    def total(key):
+        return sum(x[key] for x in rs)
+
+    def median(get):
+        values = [get(x) for x in rs if get(x) is not None]
+        return round(float(np.median(values)), 4) if values else None
+    nees = [x["nees"] for x in rs if x["nees"] is not None]
+    return (f"telemetry {r['telemetry_hz']:g} Hz, loss {r['loss']:.0%}, camera {r['camera_hz']:g} Hz, "
+            f"max_acceleration {r['max_acceleration']:g}, {len(rs)} run(s): {total('in_gap_refused')} of "
+            f"{total('bearings')} bearings refused in a gap ({total('other_refused')} otherwise), "
+            f"{total('sigma_raised')} with their sigma raised (median x{median(lambda x: x['sigma_raise_median'])}), "
+            f"health degraded {total('degraded_s')} s of {total('seconds'):g}; {total('lost')} samples lost, at most "
+            f"{max(x['longest_loss_run'] for x in rs)} in a row; placement error median "
+            f"{median(lambda x: x['placement_m']['median'])} m, 95 % {median(lambda x: x['placement_m']['p95'])} m, "
+            f"max {max(x['placement_m']['max'] for x in rs)} m; final error median "
+            f"{median(lambda x: x['source_error_m'])} m, mean NEES "
+            f"{round(float(np.mean(nees)), 2) if nees else None} ({len(nees)} estimated)")
 
 
 if __name__ == "__main__":
