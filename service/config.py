@@ -108,7 +108,7 @@ class ServiceConfig:
     command_retry: float = 1.0              # s between GUIDED/arm retries
     backlog_grace: float = 10.0             # s of its own push-back on input not held against a vehicle's link
     reorder_window: float = 1.0             # s: older bearings within it are inserted in order
-    max_acceleration: float = 1.0           # m/s²: vehicles' largest (speeding up, braking, turning); 0 = unknown
+    max_acceleration: float = 6.0           # m/s²: vehicles' largest, speed change and turn together; 0 = unknown
     sigma_floor: float = -1.0               # rad: least bearing std used; -1 = the scenario's; 0 = trust the sensor
     journal: str = "robustloc-journal.db"   # SQLite journal (WAL, synchronous=FULL)
     system_id: int = SERVICE_SYSTEM_ID      # our MAVLink system id: not a ground station's 255

@@ -8,11 +8,14 @@ telemetry is held until telemetry reaches its time (Zenoh keys are not ordered a
 each other); an older one within ``reorder_window`` s is attached to the existing pose nearest its
 time; older than that it is refused with a counted reason. Bearings before a vehicle's
 first position wait (``early``), and those that come while its telemetry is behind its
-newest sample (a possible reboot) wait as ``suspect`` until that resolves. One whose time
-falls in a gap of the vehicle's telemetry (samples lost on the way, or the service's
-restart) is placed across it when the vehicle's ``max_acceleration`` bounds where it was
-within what the bearing tells, else refused: its pose is not known. Accepted bearings are
-*staged*: journaled and applied by the next :meth:`ServiceCore.flush`.
+newest sample (a possible reboot) wait as ``suspect`` until that resolves. Where a bearing
+is placed (interpolated between two samples, in the vehicle's cadence or across a gap of
+its telemetry: samples lost on the way, the service's restart; an existing pose, for a
+late one) is off from where it was taken by at most a bound the vehicle's
+``max_acceleration`` gives: within what the bearing tells it keeps its sigma, beyond that
+its sigma is raised to cover it once the source has a range, else it is refused: its pose
+is not known. Accepted bearings are *staged*: journaled and applied by the next
+:meth:`ServiceCore.flush`.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import math
 
 from robustloc.bridges.messages import Bearing, MessageError
 from robustloc.graphs.criteria import covariance_criteria
+from robustloc.graphs.records import BEARING_STD_MAX
 from robustloc.service.recovery import apply_event
 from robustloc.service.vehicles import Link, Mission, Phase, VehicleState, bearing_key, interpolation_error
 
@@ -34,6 +38,8 @@ MIN_MOVE = 1e-3         # fraction of a step below which telemetry jitter is not
 MAX_PAYLOAD = 64 * 1024  # bytes of a bearing or request payload; larger ones are refused unparsed
 BOOT_CLOCK_RESOLUTION = 1e-3  # s: time_boot_ms
 UNIX_LOOKING = 1e9      # s: a boot-clock time this large (31 years up) is most likely Unix time
+#: rad: the most a bearing's sigma is raised to for where it was placed (the estimator's largest)
+PLACEMENT_SIGMA_MAX = BEARING_STD_MAX
 
 
 class BearingIntake:
@@ -236,12 +242,14 @@ class BearingIntake:
         """Accept a checked bearing: associate it with a pose and stage its journal events
         (odometry step if the vehicle moved, then the bearing); :meth:`flush` makes them
         durable in one transaction and only then applies them. ``key``: its
-        :func:`bearing_key`, if the caller has it. One whose time falls in a gap of the
-        vehicle's telemetry that cannot be bridged is refused instead (:meth:`_refuse_in_gap`),
-        and so is a late one whose pose is too far from where it was taken (:meth:`_late_pose`)."""
+        :func:`bearing_key`, if the caller has it. The sigma it is used with covers where it
+        was placed (:meth:`_placed_sigma`); one whose placement nothing bounds within what
+        a bearing can tell is refused instead."""
         late = self._late_pose(vs, b)
-        if self._refuse_in_gap(vs, b, late) or self._refuse_late(vs, b, late):
+        placed = self._placed_sigma(vs, b, late)
+        if placed is None:
             return
+        sigma, raised_for = placed
         v = vs.vehicle
         vs.bearings_refused, vs.bearing_refusal = 0, ""
         if late is not None:
@@ -263,7 +271,10 @@ class BearingIntake:
         if completes:
             vs.phase = Phase.COMPLETING
         ev = {"vehicle": v, "pose_index": k, "azimuth": b.azimuth, "azimuth_raw": b.azimuth, "frame": b.frame,
-              "sigma": self._sigma(b), "sigma_reported": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor, "completes_step": completes}
+              "sigma": sigma, "sigma_reported": b.sigma, "time": b.time, "seq": b.seq, "sensor": b.sensor,
+              "completes_step": completes}
+        if raised_for is not None:
+            ev["placement"] = raised_for   # m: the bound its sigma was raised for
         self._staged.append(("bearing", v, ev))
         vs.remember(key or bearing_key(b.sensor, b.seq, b.time, b.azimuth), b.azimuth, b.time,
                     self.config.reorder_window)
@@ -284,86 +295,144 @@ class BearingIntake:
             return k, tk, 0.0
         return k, tk, math.hypot(pk[0] - at[0], pk[1] - at[1])
 
-    def _refuse_late(self, vs: VehicleState, b: Bearing, late: tuple[int, float, float] | None) -> bool:
-        """Refuse a late bearing (:meth:`_late_pose`) whose pose is farther from where the
-        vehicle was at its time than the bearing can tell (:meth:`_pose_slack`): a second
-        sensor's bearing 0.1 s older than the newest pose went onto the pose before it, which
-        may be any age (the previous bearing's). Counted (``bearing.late_off_pose``)."""
-        if late is None or late[2] <= self._tolerance():
-            return False
-        k, tk, back = late
-        slack = self._pose_slack(b, vs.belief_at(b.time))
-        if back <= slack:
-            return False
-        self.counters["bearing.late_off_pose"] += 1
-        self._refuse_bearing(b.vehicle,
-            f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s came late (its newest "
-            f"pose is at {_seconds(float(vs.pose_times[-1]))} s): the pose nearest its time, at {_seconds(tk)} s, "
-            f"is {back:.3g} m from where it was, more than the {slack:.3g} m its bearing tells: refused")
-        return True
-
-    def _refuse_in_gap(self, vs: VehicleState, b: Bearing, late: tuple[int, float, float] | None = None) -> bool:
-        """Refuse ``b`` when its time falls in a gap of the vehicle's telemetry that its pose
-        cannot be bridged across. A gap: the sample before it is older than a telemetry period
-        (+ HOLD_LEAD: :func:`_reach`, what a bearing may lead the sample it goes onto by) and a
-        later one has come: the samples between were lost on the way (a radio link's losses, a
-        stall past Zenoh's lease through a bridge that caches nothing, the service's own
-        restart: :attr:`VehicleState.anchors`) and never come. The bearing goes onto the
-        position interpolated between the two (:meth:`VehicleState.belief_at`), which is
-        within :func:`interpolation_error` of where the vehicle was, given ``max_acceleration``;
-        it is refused when that bound exceeds what the bearing can tell (:meth:`_pose_slack`).
-        One that comes late goes onto an existing pose instead (:meth:`_late_pose`): the
-        distance from there to the interpolated position is added to the bound.
-        A vehicle that moved no farther than its arrival tolerance across the gap is where the
-        service holds it to be at a target (a parked rover's EKF jitter): placed as usual.
-        Counted (``bearing.in_telemetry_gap``; a bridged one ``bearing.gap_bridged``), said on
-        diagnostics and by health."""
-        before, after = vs.samples_around(b.time)
-        if before is None or after is None:   # newer than every sample, or older than all: no gap
-            return False
-        since, until = b.time - before[0], after[0] - b.time
-        if not any(before is a for a in vs.anchors) and since <= _reach(vs):
-            return False   # the vehicle's own cadence: no sample lost (an anchor is no sample of it)
-        (t0, x0, y0), (t1, x1, y1) = before, after
-        moved = math.hypot(x1 - x0, y1 - y0)
-        if moved <= self._tolerance():
-            return False   # it stood still over the gap: where it was is where it is
-        error = interpolation_error(self.config.max_acceleration, since, until)
+    def _placed_sigma(self, vs: VehicleState, b: Bearing, late: tuple[int, float, float] | None
+                      ) -> tuple[float, float | None] | None:
+        """(rad: the sigma ``b`` is used with, m: the placement bound it was raised for, None
+        if it was not), or None when it is refused. Where a bearing is
+        placed is off from where it was taken by at most :meth:`_placement` m: the position
+        interpolated between the telemetry samples around its time is within
+        :func:`interpolation_error` of the vehicle's (given ``max_acceleration``), in the
+        vehicle's own cadence as across a gap of it (samples lost, a restart), and a late one
+        goes onto an existing pose, farther off by that pose's distance from there. Within
+        the arrival tolerance (where the service holds a vehicle to be at a target) or within
+        its sigma times the least range the estimate allows (:meth:`_least_range`: off by that
+        across the line of sight, its azimuth moves by its own sigma) it keeps its sigma.
+        Beyond, its azimuth may be off by up to the bound over the least range, and that is
+        the sigma it is used with (journaled: a replay uses the same), up to
+        PLACEMENT_SIGMA_MAX; without a range of the source yet, or past that, it is refused:
+        its pose is not known well enough for it to tell anything (counted:
+        ``bearing.in_telemetry_gap``, said by health, for one in a gap; ``bearing.late_off_pose``
+        for a late one; ``bearing.off_its_samples`` in the vehicle's cadence or past its newest
+        sample; a placed one in a
+        gap counts ``bearing.gap_bridged``, one with its sigma raised
+        ``bearing.sigma_for_placement``)."""
+        sigma = self._sigma(b)
+        bound, gap = self._placement(vs, b, late)
         at = vs.belief_at(b.time)
-        # late: it goes onto an existing pose, not onto the interpolated position: off by as
-        # much more as that pose is from it
-        _k, tk, back = late if late is not None else (None, None, 0.0)
-        slack = self._pose_slack(b, at)
-        if error + back <= slack:
-            self.counters["bearing.gap_bridged"] += 1
-            return False
+        least = None if at is None else self._least_range(at)
+        # bridged: placed across a gap the vehicle moved across (one it stood still across is no gap to it)
+        bridged = gap is not None and gap[2] > self._tolerance()
+        if bound <= self._tolerance() or (least is not None and bound <= sigma * least):
+            if bridged:
+                self.counters["bearing.gap_bridged"] += 1
+            return sigma, None
+        placed = bound / least if least is not None and least > 0 else math.inf
+        if placed <= PLACEMENT_SIGMA_MAX:
+            self.counters["bearing.sigma_for_placement"] += 1
+            if bridged:
+                self.counters["bearing.gap_bridged"] += 1
+            return placed, bound
+        self._refuse_placement(vs, b, late, gap, bound, least)
+        return None
+
+    def _placement(self, vs: VehicleState, b: Bearing, late: tuple[int, float, float] | None
+                   ) -> tuple[float, tuple[float, float, float] | None]:
+        """m: how far the pose ``b`` goes onto may be from where the vehicle was at its time,
+        and, when its time falls in a gap of the vehicle's telemetry, the gap (t0 s, t1 s, m
+        the vehicle moved across it). A gap: the sample before it is older than a telemetry
+        period (+ HOLD_LEAD: :func:`_reach`, what a bearing may lead the sample it goes onto
+        by), or is a restart's :attr:`VehicleState.anchors`, and a later one has come: the
+        samples between were lost on the way (a radio link's losses, a stall past Zenoh's
+        lease through a bridge that caches nothing, the service's own restart) and never
+        come. Between two samples the vehicle moved no farther than its arrival tolerance
+        across, it is where the service holds it to be (a parked rover's EKF jitter): no
+        interpolation error, however long the gap. A bearing at the newest sample goes onto it
+        as it is; one after it (held past its wait, the next sample lost or late:
+        :meth:`_release_held`) goes onto it too, :meth:`_extrapolation` off."""
+        back = 0.0 if late is None else late[2]
+        before, after = vs.samples_around(b.time)
+        if before is not None and after is None and b.time > before[0] + 1e-9:
+            return self._extrapolation(vs, b.time - before[0]) + back, None
+        if before is None or after is None:   # at the newest sample, or older than all
+            return back, None
+        (t0, x0, y0), (t1, x1, y1) = before, after
+        since, until = b.time - t0, t1 - b.time
+        in_gap = any(before is a for a in vs.anchors) or since > _reach(vs)
+        moved = math.hypot(x1 - x0, y1 - y0)
+        gap = (t0, t1, moved) if in_gap else None
+        if moved <= self._tolerance():
+            return back, gap
+        return interpolation_error(self.config.max_acceleration, since, until) + back, gap
+
+    def _extrapolation(self, vs: VehicleState, lead: float) -> float:
+        """m: how far the vehicle may be, ``lead`` s after its newest telemetry sample, from
+        that sample. Its mean velocity between the two newest samples (dt s apart) is within
+        a dt / 2 of its velocity at the newest, and over the lead it changes by at most
+        a lead: |v_mean| lead + a lead (dt + lead) / 2. Infinite with one sample (no speed
+        known) or no max_acceleration set. A parked vehicle is not assumed to stay parked:
+        a target may have come meanwhile."""
+        a = self.config.max_acceleration
+        if len(vs.telemetry) < 2 or a <= 0:
+            return math.inf
+        (t0, x0, y0), (t1, x1, y1) = vs.telemetry[-2], vs.telemetry[-1]
+        if t1 <= t0:
+            return math.inf
+        return math.hypot(x1 - x0, y1 - y0) / (t1 - t0) * lead + 0.5 * a * lead * (t1 - t0 + lead)
+
+    def _refuse_placement(self, vs: VehicleState, b: Bearing, late: tuple[int, float, float] | None,
+                          gap: tuple[float, float, float] | None, bound: float, least: float | None) -> None:
+        """Refuse ``b``, whose placement (:meth:`_placement`: ``bound`` m) is more than it can
+        tell: counted by where it fell (:meth:`_placed_sigma`), its reason said."""
+        tell = (f"more than the {self._tolerance():.3g} m its bearing tells (no range of the source yet)"
+                if least is None or least <= 0 else
+                f"more than its bearing can tell at {least:.3g} m (the least range the estimate allows) with "
+                f"a sigma of at most {PLACEMENT_SIGMA_MAX:.3g} rad")
+        who = f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s"
+        error = bound - (0.0 if late is None else late[2])
+        if late is not None and error <= 0.0:   # at a sample, or where the vehicle stood: its pose alone
+            self.counters["bearing.late_off_pose"] += 1
+            self._refuse_bearing(b.vehicle,
+                f"{who} came late (its newest pose is at {_seconds(float(vs.pose_times[-1]))} s): the pose nearest "
+                f"its time, at {_seconds(late[1])} s, is {late[2]:.3g} m from where it was, {tell}: refused")
+            return
+        off = ("no max_acceleration is set" if math.isinf(error) else
+               f"between them it may be {error:.3g} m off (max_acceleration {self.config.max_acceleration:g} m/s²)")
+        if late is not None:
+            off += (f", and the pose at {_seconds(late[1])} s it would go onto (it came late) is {late[2]:.3g} m "
+                    "from there")
+        before, after = vs.samples_around(b.time)
+        if after is None:
+            self.counters["bearing.off_its_samples"] += 1
+            speed = ("" if math.isinf(error) else
+                     f"from there it may be {error:.3g} m off (max_acceleration {self.config.max_acceleration:g} m/s²)")
+            self._refuse_bearing(b.vehicle,
+                f"{who} is {_seconds(b.time - before[0])} s past its newest telemetry sample ({_seconds(before[0])} s), "
+                f"where it would go: {speed or 'no speed or max_acceleration known to bound where it was'}, {tell}: "
+                "refused")
+            return
+        if gap is None:
+            self.counters["bearing.late_off_pose" if late is not None else "bearing.off_its_samples"] += 1
+            self._refuse_bearing(b.vehicle,
+                f"{who} falls between its telemetry samples of {_seconds(before[0])} s and {_seconds(after[0])} s "
+                f"({off}, {tell}): refused")
+            return
+        t0, t1, moved = gap
         self.counters["bearing.in_telemetry_gap"] += 1
         vs.gap_bearings += 1
         vs.gap_wall = self.clock()
-        off = ("no max_acceleration is set" if math.isinf(error) else
-               f"between them it may be {error:.3g} m off (max_acceleration {self.config.max_acceleration:g} m/s²)")
-        if tk is not None:
-            off += f", and the pose at {_seconds(tk)} s it would go onto (it came late) is {back:.3g} m from there"
         self._refuse_bearing(b.vehicle,
-            f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s falls in a "
-            f"{_seconds(t1 - t0, 1)} s gap of its telemetry ({_seconds(t0)} s to {_seconds(t1)} s, "
-            f"{moved:.3g} m apart; {off}, more than the {slack:.3g} m its bearing tells): its pose is not "
-            "known, refused")
-        return True
+            f"{who} falls in a {_seconds(t1 - t0, 1)} s gap of its telemetry ({_seconds(t0)} s to {_seconds(t1)} s, "
+            f"{moved:.3g} m apart; {off}, {tell}): its pose is not known, refused")
 
-    def _pose_slack(self, b: Bearing, at: tuple[float, float]) -> float:
-        """m a bearing's pose may be off and the bearing tell no difference: the arrival
-        tolerance (where the service holds a vehicle to be at a target), or its sigma times
-        the least range the current estimate allows from ``at`` (source estimate less 2 sigma
-        of it): off by that across the line of sight, its azimuth moves by its own sigma."""
-        slack = self._tolerance()
+    def _least_range(self, at: tuple[float, float]) -> float | None:
+        """m: the least range from ``at`` the current estimate allows (the distance to the
+        source estimate less 2 sigma of it), None before the source has a range."""
         snap = self.snapshot
         cov = None if snap is None or snap.source is None else snap.known_cov
-        if cov is not None:
-            spread = 2.0 * float(covariance_criteria(cov)["e"])
-            least = math.hypot(snap.source[0] - at[0], snap.source[1] - at[1]) - spread
-            slack = max(slack, self._sigma(b) * least)
-        return slack
+        if cov is None:
+            return None
+        spread = 2.0 * float(covariance_criteria(cov)["e"])
+        return math.hypot(snap.source[0] - at[0], snap.source[1] - at[1]) - spread
 
     def _sigma(self, b: Bearing) -> float:
         """rad: the std a bearing is used with: its own, or the floor if larger."""

@@ -413,8 +413,11 @@ def test_a_bearing_stamped_in_a_gap_of_the_telemetry_is_refused_not_put_on_the_p
     the way, a stall through a bridge without a cache): a bearing stamped in the gap, held
     ahead of the telemetry or come after it, would go onto the sample before the gap, where
     the vehicle no longer was. It is refused (counted, its reason, health), no pose moves;
-    one within a telemetry period of the sample before the gap, and one in a gap the vehicle
-    stood still across, are placed as usual."""
+    one at the sample before the gap, and one in a gap the vehicle stood still across, are
+    placed as usual. One 0.05 s after that sample, within a telemetry period of it, went onto
+    it unchecked before; between it and the next, 5 s later, the interpolation is no better
+    bounded than in the gap (paper-2016's 1 mm tolerance, no range yet): refused too
+    (``bearing.off_its_samples``)."""
     core, journal = _core(tmp_path)     # telemetry at 1.0 s, at (0, 0)
     try:
         mav = _mav(1)
@@ -424,22 +427,27 @@ def test_a_bearing_stamped_in_a_gap_of_the_telemetry_is_refused_not_put_on_the_p
                                                                               0, 0, 0, 0)), wall)
         for k in range(1, 6):
             position(1.0 + 0.1 * k, 0.01 * k, 10.0 + 0.1 * k)     # up to 1.5 s, at 5 cm
-        core.handle_bearing_payload(1, _b(1.55, 0.5, 1), 10.6)   # 0.05 s after the last sample: held
+        core.handle_bearing_payload(1, _b(1.5, 0.5, 1), 10.6)    # at the last sample: placed there
+        core.handle_bearing_payload(1, _b(1.55, 0.55, 5), 10.6)  # 0.05 s after the last sample: held
         core.handle_bearing_payload(1, _b(3.0, 0.6, 2), 10.6)    # in the gap to come: held
         assert core.counters["bearing.held"] == 2
         position(6.5, 0.5, 10.7)                                  # 5 s later, 45 cm further
         core.handle_bearing_payload(1, _b(4.0, 0.7, 3), 10.7)    # in the gap, come after it
         core.flush(10.7)
-        assert core.counters["bearing.in_telemetry_gap"] == 2 and core.counters["rejected.bearing"] == 2
+        assert core.counters["bearing.in_telemetry_gap"] == 2 and core.counters["bearing.off_its_samples"] == 1
+        assert core.counters["rejected.bearing"] == 3
         reason = core.rejections[-1].reason
         assert "timestamp 4.000 s falls in a 5.0 s gap of its telemetry (1.500 s to 6.500 s" in reason, reason
+        first = [r.reason for r in core.rejections if "seq 5" in r.reason]
+        assert len(first) == 1 and "timestamp 1.550 s falls between its telemetry samples of 1.500 s and " \
+            "6.500 s" in first[0], first
         rows = [(e.payload["seq"], e.payload["time"]) for e in journal.events(("bearing",))]
-        assert rows == [(1, 1.55)], rows
-        assert [e.payload["time"] for e in journal.events(("odometry",))] == [1.55]
+        assert rows == [(1, 1.5)], rows
+        assert [e.payload["time"] for e in journal.events(("odometry",))] == [1.5]
         health = core.health(True)
         assert "vehicle 1: 2 bearing(s) refused, stamped in a gap of its telemetry (its frames lost on the way)" \
             in health["reasons"] and health["status"] == "degraded"
-        assert health["bearings_refused"][1]["since_accepted"] == 2
+        assert health["bearings_refused"][1]["since_accepted"] == 3
         # standing still across a gap: where it was is where it is
         position(6.6, 0.51, 10.8)
         position(12.0, 0.51, 10.9)
@@ -458,8 +466,8 @@ def test_a_parked_vehicle_keeps_its_bearings_across_a_sample_lost_on_a_radio_lin
     other (it is where the service holds it to be), not refused, and health stays ok. The
     same gap with a move past the tolerance (30 cm) is bridged too: the bearing goes onto the
     position interpolated between the samples around it (at the default max_acceleration of
-    1 m/s² within 1 m/s² x 0.45 s x 0.05 s / 2 = 1.1 cm of where the rover was); a gap of 3 s
-    (1.1 m off mid-gap) is not: refused, health degraded."""
+    6 m/s² within 6 m/s² x 0.45 s x 0.05 s / 2 = 6.8 cm of where the rover was); a gap of 3 s
+    (6.75 m off mid-gap) is not: refused, health degraded."""
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=1.0)
     journal = Journal(config.journal)
     core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
@@ -496,7 +504,7 @@ def test_a_parked_vehicle_keeps_its_bearings_across_a_sample_lost_on_a_radio_lin
         core.flush(10.0)
         assert _gap_refusals(core) == 1 and [e.payload["seq"] for e in journal.events(("bearing",))] == [1, 2]
         reason = core.rejections[-1].reason
-        assert "between them it may be 1.12 m off (max_acceleration 1 m/s²), more than the 0.1 m" in reason, reason
+        assert "between them it may be 6.75 m off (max_acceleration 6 m/s²), more than the 0.1 m" in reason, reason
         assert core.health(True)["status"] == "degraded"
     finally:
         journal.close()
@@ -504,6 +512,93 @@ def test_a_parked_vehicle_keeps_its_bearings_across_a_sample_lost_on_a_radio_lin
 
 def _gap_refusals(core) -> int:
     return core.counters.get("bearing.in_telemetry_gap", 0)
+
+
+def test_a_bearing_between_two_samples_of_the_vehicles_own_cadence_is_held_to_the_same_bound(tmp_path):
+    """LOCAL_POSITION_NED at 1 Hz (a stock Rover's ``SRn_POSITION``), none lost, the rover
+    driving north at 1 m/s; step 2 m (a 0.2 m arrival tolerance), the default
+    max_acceleration (6 m/s²): mid-way between two samples the interpolated position may be
+    6 x 0.5 x 0.5 / 2 = 0.75 m from the rover's. Before the source has a range a bearing there
+    is refused (``bearing.off_its_samples``: no gap, health names none); one 0.05 s after a
+    sample (0.14 m) and one at a sample are placed as they were. Once the source has a range
+    the one mid-way is placed with its sigma raised to 0.75 m over the least range the
+    estimate allows, journaled, and so is one held past its wait for a sample that was lost
+    (onto the newest sample, as far off as the speed between the two newest and the bound
+    allow); a restart on the journal rebuilds the same estimate bit for bit. Before, no bound
+    was checked within the cadence nor past the newest sample: every one went in at its own
+    sigma."""
+    from test_restart_restore import _assert_same, _state
+
+    source = (10.0, 10.0)
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    assert config.max_acceleration == 6.0
+    mav = _mav(1)
+
+    def position(core, t: float) -> None:
+        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), t - 1.0, 0.0,
+                                                                          0, 1.0, 0, 0)), 10.0)
+
+    def bearing(core, t: float, seq: int) -> None:
+        az = math.atan2(source[1], source[0] - (t - 1.0))
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=az, frame="world", sigma=0.01,
+                                               seq=seq).to_bytes(), 10.0)
+        core.flush(10.0)
+
+    with Journal(config.journal) as journal:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        for t in (1.0, 2.0, 3.0):
+            position(core, t)
+        bearing(core, 2.0, 1)
+        assert core.snapshot is None or core.snapshot.known_cov is None   # no range yet
+        bearing(core, 2.5, 2)    # mid-way: 0.75 m
+        bearing(core, 2.05, 3)   # 0.05 s after the sample: 6 x 0.05 x 0.95 / 2 = 0.14 m
+        bearing(core, 3.0, 4)    # at the sample
+        rows = [e.payload for e in journal.events(("bearing",))]
+        assert [(p["seq"], p["sigma"]) for p in rows] == [(1, 0.01), (3, 0.01), (4, 0.01)], rows
+        assert core.counters["bearing.off_its_samples"] == 1 and core.counters["rejected.bearing"] == 1
+        reason = core.rejections[-1].reason
+        assert "seq 2: timestamp 2.500 s falls between its telemetry samples of 2.000 s and 3.000 s (between " \
+               "them it may be 0.75 m off (max_acceleration 6 m/s²), more than the 0.2 m its bearing tells (no " \
+               "range of the source yet)): refused" in reason, reason
+        assert core.counters.get("bearing.in_telemetry_gap", 0) == 0
+        assert not any("gap of its telemetry" in r for r in core.health(True)["reasons"])
+        seq, t = 4, 3.0
+        while core.snapshot.known_cov is None:   # bearings at the samples until the source has a range
+            t += 1.0
+            assert t < 12.0, "no range of the source after 10 m"
+            position(core, t)
+            seq += 1
+            bearing(core, t, seq)
+        position(core, t + 1.0)
+        snap = core.snapshot
+        at = (t - 0.5, 0.0)
+        least = math.hypot(snap.source[0] - at[0], snap.source[1] - at[1]) \
+            - 2.0 * math.sqrt(np.linalg.eigvalsh(snap.known_cov)[-1])
+        assert 0.01 * least < 0.75   # beyond what the bearing tells at its own sigma
+        bearing(core, t + 0.5, seq + 1)
+        row = [e.payload for e in journal.events(("bearing",))][-1]
+        assert row["seq"] == seq + 1 and row["sigma_reported"] == 0.01
+        assert row["sigma"] == pytest.approx(0.75 / least, rel=1e-9)
+        assert core.counters["bearing.sigma_for_placement"] == 1 and core.counters["rejected.bearing"] == 1
+        # 0.5 s past the newest sample, the next one lost: held two periods, then onto the newest
+        # sample, which the rover (1 m/s between the two newest) may be 1 x 0.5 + 6 x 0.5 x 1.5 / 2 from
+        snap = core.snapshot
+        least = math.hypot(snap.source[0] - t, snap.source[1]) \
+            - 2.0 * math.sqrt(np.linalg.eigvalsh(snap.known_cov)[-1])
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t + 1.5, azimuth=0.9, frame="world", sigma=0.01,
+                                               seq=seq + 2).to_bytes(), 10.0)
+        assert core.counters["bearing.held"] == 1
+        core.tick(12.5)
+        core.flush(12.5)
+        row = [e.payload for e in journal.events(("bearing",))][-1]
+        assert row["seq"] == seq + 2 and row["placement"] == pytest.approx(0.5 + 2.25, rel=1e-9), row
+        assert row["sigma"] == pytest.approx(2.75 / least, rel=1e-9), row
+        live = _state(core.est)
+    with Journal(config.journal) as journal:
+        restored = ServiceCore(config, journal, Outputs(), clock=lambda: 20.0)
+        _assert_same(_state(restored.est), live)
 
 
 def test_a_bearing_in_a_gap_is_placed_when_its_sigma_times_the_range_bounds_the_interpolation(tmp_path):
@@ -592,10 +687,12 @@ def test_a_late_bearing_in_a_gap_is_judged_by_the_pose_it_goes_onto_not_the_inte
     samples around it is within 1 m/s² x 0.6 s x 0.4 s / 2 = 12 cm of where the rover was
     (under the 20 cm tolerance), but a late bearing goes onto the existing pose nearest its
     time (5.0 s, 40 cm on), not onto the interpolated position: judged by that, it is
-    refused (it went onto the pose of 4.0 s, 60 cm back). One at 4.1 s (within the
-    vehicle's cadence, no gap) goes onto the pose of 4.0 s, 10 cm back."""
+    refused (it went onto the pose of 4.0 s, 60 cm back). One at 4.1 s (0.1 s after a sample:
+    not in the gap by its name, held to the same bound: 1 m/s² x 0.1 s x 0.9 s / 2 = 4.5 cm)
+    goes onto the pose of 4.0 s, 10 cm back. (max_acceleration 1 m/s²: a rover that turns only
+    where it stands.)"""
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=2.0,
-                           sigma_floor=0.0)
+                           sigma_floor=0.0, max_acceleration=1.0)
     journal = Journal(config.journal)
     core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
     mav = _mav(1)

@@ -7,15 +7,17 @@ fresh ServiceCore restores from the copy. The rover drove on meanwhile; its sens
 delivers the bearings it took while the service was down, then its first live sample
 comes. Those bearings fall in the gap between where the journal last had the rover and
 that sample: each is placed between the two, by the rule of a gap of the telemetry
-(BearingIntake._refuse_in_gap), or refused; none goes onto the first live sample, 3 m
-away from where the rover took it.
+(BearingIntake._placed_sigma), with the sigma their placement needs, or refused; none goes
+onto the first live sample, 3 m away from where the rover took it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sqlite3
 
+import numpy as np
 import pytest
 from test_policy import Outputs, _mav, _wire
 
@@ -71,24 +73,33 @@ def _live(tmp_path, samples: int, bearing_times, last_update=None) -> tuple[Serv
     return _config(tmp_path / "killed.db"), mav, seq
 
 
-def test_bearings_between_the_journals_newest_pose_and_the_first_live_sample_are_placed_between_or_refused(
-        tmp_path):
+def test_bearings_between_the_journals_newest_pose_and_the_first_live_sample_are_placed_between_them(tmp_path):
     """Live: LOCAL_POSITION_NED at 4 Hz from 1 s to 5 s, bearings 0.2 s before each sample
     and at it. The kill copy ends with the pose of 5.0 s (at 4 m). After the restart, the
     bearings of 5.1, 5.3, 6.0 and 7.9 s come, then the first live sample, at 8.0 s (7 m):
-    a 3 s gap, 1 m/s² bounds the interpolation's error by 0.15 m at 5.1 s and 7.9 s (within
-    the 0.2 m arrival tolerance: placed at 4.1 m and 6.9 m, where the rover was) and by
-    0.41 m and 1 m at 5.3 s and 6.0 s (refused, counted, health names them). Before, all
-    four went onto the first live sample's position: the first on a new pose at 5.1 s
-    believed at 7 m, the three others on that pose."""
+    a 3 s gap; at max_acceleration 1 m/s² the interpolation's error is bounded by 0.15 m at
+    5.1 s and 7.9 s (within the 0.2 m arrival tolerance: placed at 4.1 m and 6.9 m, where the
+    rover was, at their own sigma) and by 0.41 m and 1 m at 5.3 s and 6.0 s: more than their
+    sigma (0.01 rad) tells at the least range the restored estimate allows (about 18 m), so
+    they are placed with their sigma raised to the bound over that range (journaled), not
+    refused as before the estimate's range was used for it. Before that, all four went onto
+    the first live sample's position: the first on a new pose at 5.1 s believed at 7 m, the
+    three others on that pose."""
     def live_end(core, _journal):
         assert float(core.vehicles[1].pose_times[-1]) == 5.0 and core.vehicles[1].belief == (4.0, 0.0)
 
     config, mav, seq = _live(tmp_path, 17, lambda t: [bt for bt in (round(t - 0.2, 3), t) if bt > 1.0], live_end)
+    config = dataclasses.replace(config, max_acceleration=1.0)
     with Journal(config.journal) as journal:
         core = ServiceCore(config, journal, Outputs(), clock=lambda: 20.0)
         vs = core.vehicles[1]
         assert vs.anchor == (5.0, 4.0, 0.0) and not vs.telemetry
+        snap = core.snapshot
+        assert snap.known_cov is not None   # the restored estimate has a range of the source
+
+        def least(t: float) -> float:
+            return math.hypot(snap.source[0] - _rover_x(t), snap.source[1]) \
+                - 2.0 * math.sqrt(np.linalg.eigvalsh(snap.known_cov)[-1])
         before = len(list(journal.events(("bearing",))))
         for bt in (5.1, 5.3, 6.0, 7.9):   # the sensor's cache, after the restart
             seq += 1
@@ -98,26 +109,28 @@ def test_bearings_between_the_journals_newest_pose_and_the_first_live_sample_are
         core.flush(20.0)
         odometry = {e.payload["time"]: e.payload["belief"] for e in journal.events(("odometry",))}
         placed = [e.payload for e in journal.events(("bearing",))][before:]
-        assert [p["time"] for p in placed] == [5.1, 7.9]
+        assert [p["time"] for p in placed] == [5.1, 5.3, 6.0, 7.9]
         for p in placed:   # each on a pose of its own, where the rover was at its time
             assert odometry[p["time"]] == pytest.approx([_rover_x(p["time"]), 0.0], abs=1e-9)
-        assert len({p["pose_index"] for p in placed}) == 2
-        assert core.counters["bearing.in_telemetry_gap"] == 2 and core.counters["bearing.gap_bridged"] == 2
-        reasons = [r.reason for r in list(core.rejections)[-2:]]
-        assert "timestamp 5.300 s falls in a 3.0 s gap of its telemetry (5.000 s to 8.000 s, 3 m apart; " \
-               "between them it may be 0.405 m off" in reasons[0], reasons
-        assert "timestamp 6.000 s" in reasons[1] and "it may be 1 m off" in reasons[1], reasons
-        health = core.health(True)
-        assert "vehicle 1: 2 bearing(s) refused, stamped in a gap of its telemetry (its frames lost on the way)" \
-            in health["reasons"]
-        # the live telemetry goes on: its cadence is the vehicle's own again, nothing refused
+        assert len({p["pose_index"] for p in placed}) == 4
+        bounds = {5.3: 0.5 * 0.3 * 2.7, 6.0: 0.5 * 1.0 * 2.0}   # a t0 t1 / 2
+        for p in placed:
+            if p["time"] in bounds:
+                assert p["sigma"] == pytest.approx(bounds[p["time"]] / least(p["time"]), rel=1e-9), p
+                assert p["placement"] == pytest.approx(bounds[p["time"]], rel=1e-9) and p["sigma"] > 0.01, p
+            else:
+                assert p["sigma"] == 0.01 and "placement" not in p, p
+        assert core.counters.get("bearing.in_telemetry_gap", 0) == 0 and core.counters["bearing.gap_bridged"] == 4
+        assert core.counters["bearing.sigma_for_placement"] == 2
+        assert not any("gap of its telemetry" in r for r in core.health(True)["reasons"])
+        # the live telemetry goes on: its cadence is the vehicle's own again, placed at its sigma
         for k in range(1, 5):
             t = 8.0 + 0.25 * k
             _position(core, mav, t)
             seq += 1
             _bearing(core, t - 0.1, seq)
             core.flush(20.0)
-        assert core.counters["bearing.in_telemetry_gap"] == 2
+        assert core.counters["bearing.sigma_for_placement"] == 2
         assert [e.payload["time"] for e in journal.events(("bearing",))][-4:] == [8.15, 8.4, 8.65, 8.9]
 
 
