@@ -13,6 +13,11 @@ EARTH_RADIUS_M = 6378137.0   # WGS-84 equatorial radius
 ARDUPILOT_SITL_HOME = (-35.363261, 149.165230, 584.0)
 
 
+def is_geodetic_point(lat: float, lon: float, alt: float) -> bool:
+    """Whether (lat deg, lon deg, alt m) can be a point on the earth: finite, in range."""
+    return math.isfinite(alt) and -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0
+
+
 def local_to_geodetic(north: float, east: float, origin_lat: float, origin_lon: float) -> tuple[float, float]:
     """(lat, lon) degrees of a LOCAL_NED position (north, east m) about the origin."""
     lat = origin_lat + math.degrees(north / EARTH_RADIUS_M)

@@ -102,9 +102,11 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.est = make_estimator(config.estimator, estimator_config(config), self.history)
         self._rule_rng = np.random.default_rng()   # the random baseline's draws only
         self.vehicles = {v: VehicleState(v) for v in config.vehicles}
-        #: the world frame's geodetic origin: the first accepted EKF origin, and which vehicle sent it
+        #: the world frame's geodetic origin: the first accepted EKF origin, which vehicle sent it,
+        #: and whether it came from the journal (a restart's, :meth:`Recovery._restore`)
         self.world_frame_origin: tuple[float, float, float] | None = None
         self.world_origin_from: int | None = None
+        self.world_origin_restored = False
         self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
         self.counters: Counter = Counter()
         #: the newest refusals, each checked once when made: diagnostics carries them as they are
@@ -462,7 +464,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
     def world_origin(self) -> tuple[float, float, float] | None:
         """The geodetic point (lat deg, lon deg, alt m) of the world frame's (0, 0): the
         first EKF origin a vehicle sent, kept (the vehicles share one local frame, and it
-        does not move), None before any has (:meth:`_on_origin`)."""
+        does not move) and journaled (a restart restores it), None before any has
+        (:meth:`_on_origin`)."""
         return self.world_frame_origin
 
     def tick(self, now: float) -> None:

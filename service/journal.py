@@ -8,7 +8,8 @@ rebuild the graph (:func:`robustloc.service.recovery.replay_events`).
 Table ``events(seq INTEGER PRIMARY KEY, kind TEXT, vehicle INTEGER, payload TEXT (JSON),
 wall REAL)``; kinds: ``config``, ``vehicle``, ``odometry``, ``bearing``, ``update`` (the estimator
 ran one update over the events since the previous one), ``plan``, ``mission``, ``control`` (a
-vehicle paused by its operator, or resumed).
+vehicle paused by its operator, or resumed), ``origin`` (the world frame's geodetic origin,
+the first EKF origin a vehicle sent).
 Bursts are group-committed (:meth:`Journal.append_many`: one transaction, one fsync).
 
 The database is written by the journal's own writer *process*
@@ -48,7 +49,7 @@ from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHE
 __all__ = ["KINDS", "SCHEMA", "INSERT", "ONE_STATEMENT", "Journal", "JournalError", "JournalEvent", "Durable",
            "check_journal_path", "check_creatable_dir", "check_single_writer", "make_dir", "open_existing"]
 
-KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission", "control")
+KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission", "control", "origin")
 WRITER = Path(__file__).with_name("journal_writer.py")
 OPEN_TIMEOUT = 30.0     # s for the writer process to start and open the database
 CLOSE_TIMEOUT = 30.0    # s for it to checkpoint and exit

@@ -24,6 +24,7 @@ from dataclasses import asdict
 from typing import Any
 
 from robustloc.bridges.autopilot import GUIDED
+from robustloc.bridges.geodesy import is_geodetic_point
 from robustloc.bridges.messages import Plan
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import EstimatorConfig, make_estimator
@@ -292,6 +293,9 @@ class Recovery:
             if ev.kind == "mission":
                 self.mission, self.mission_reason = Mission(p["state"]), p.get("reason", "")
                 continue
+            if ev.kind == "origin":
+                self._restore_origin(ev)
+                continue
             v = ev.vehicle
             vs = self.vehicles.get(v) if v is not None else None
             if ev.kind == "plan" and vs is not None:
@@ -384,6 +388,29 @@ class Recovery:
         elif link == "rebooted":
             vs.link, vs.phase, vs.target, vs.plan_time = Link.REBOOTED, Phase.OUT, None, None
             vs.left_as, vs.own_change = None, None
+
+    def _restore_origin(self, ev: JournalEvent) -> None:
+        """A journaled world-frame origin (:meth:`VehicleControl._on_origin`): the world
+        frame's again, as latched then, so the restored estimate maps through it before any
+        vehicle is heard. A journal of a version before these events has none: the origin is
+        then learnt again from the vehicles. A vehicle reporting another one after the
+        restart is warned about and counted, as live (``vehicle.origin_mismatch``); the
+        frame the journal's poses are in stays."""
+        if self.world_frame_origin is not None:   # one is written per run; the first stands
+            return
+        try:
+            lat, lon, alt = (float(c) for c in ev.payload["origin"])
+        except (KeyError, TypeError, ValueError) as exc:
+            self.counters["restore.origin_refused"] += 1
+            log.warning("journal event %d refused on restore: origin %r unreadable (%s)", ev.seq,
+                        ev.payload.get("origin"), exc)
+            return
+        if not is_geodetic_point(lat, lon, alt):
+            self.counters["restore.origin_refused"] += 1
+            log.warning("journal event %d refused on restore: origin (%s, %s, %s) out of range", ev.seq, lat, lon, alt)
+            return
+        self.world_frame_origin, self.world_origin_from = (lat, lon, alt), ev.vehicle
+        self.world_origin_restored = True
 
     def _build_from(self, config: ServiceConfig) -> None:
         """Take ``config`` (resolved) as the service's, and rebuild the estimator when it

@@ -80,7 +80,7 @@ from robustloc.bridges.autopilot import (
     StatusText,
     SystemTime,
 )
-from robustloc.bridges.geodesy import geodetic_to_local
+from robustloc.bridges.geodesy import geodetic_to_local, is_geodetic_point
 from robustloc.graphs.archive import HOT_ROWS, Rows
 from robustloc.scenario_files import float32_problem
 
@@ -688,10 +688,12 @@ class VehicleControl:
     def _on_origin(self, vs: VehicleState, o: GlobalOrigin) -> None:
         """GPS_GLOBAL_ORIGIN: the geodetic point of the vehicle's LOCAL_NED origin. The first
         accepted one is the world frame's (:attr:`world_frame_origin`, latched: the
-        estimator's frame does not move after it); one from a rebooted vehicle (its new EKF
-        origin belongs to no frame the estimator has) and (0, 0) (no origin) are ignored
-        and counted; any other far from the latched one is warned about and counted."""
-        if not (math.isfinite(o.alt) and -90.0 <= o.lat <= 90.0 and -180.0 <= o.lon <= 180.0):
+        estimator's frame does not move after it; journaled as an ``origin`` event, which a
+        restart restores, and the estimate published again through it); one from a rebooted
+        vehicle (its new EKF origin belongs to no frame the estimator has) and (0, 0) (no
+        origin) are ignored and counted; any other far from the latched (or restored) one is
+        warned about and counted."""
+        if not is_geodetic_point(o.lat, o.lon, o.alt):
             self.reject("mavlink", f"vehicle {vs.vehicle} GPS_GLOBAL_ORIGIN ({o.lat}, {o.lon}, {o.alt}) out of range",
                         publish=False)
             return
@@ -707,19 +709,26 @@ class VehicleControl:
         if origin == vs.origin:
             return
         log.info("vehicle %d EKF origin: %.7f, %.7f, %.1f m", vs.vehicle, *origin)
-        vs.origin = origin
         world = self.world_frame_origin
         if world is None:
+            # journaled before it is taken: a restart restores the frame's origin with the poses in it
+            self.journal.append("origin", {"origin": list(origin), "vehicle": vs.vehicle}, vehicle=vs.vehicle)
+            vs.origin = origin
             self.world_frame_origin, self.world_origin_from = origin, vs.vehicle
+            # the estimate already out (a restart's restored one, or one before any origin) maps through it now,
+            # not at the next step, which a completed, paused or stopped mission never takes
+            self.publish_estimate()
             return
+        vs.origin = origin
         apart = math.hypot(*geodetic_to_local(o.lat, o.lon, world[0], world[1]))
         if apart > ORIGINS_AGREE_M:
             # each LOCAL_POSITION_NED (and each target sent back) is about its own vehicle's
             # origin: the estimator's one world frame would mix them
             self.counters["vehicle.origin_mismatch"] += 1
-            log.warning("vehicle %d has its EKF origin %.2f m from the world frame's (vehicle %d's, kept): their "
+            log.warning("vehicle %d has its EKF origin %.2f m from the world frame's (vehicle %d's%s, kept): their "
                         "local frames differ and the estimate mixes them; give every vehicle the same origin "
-                        "(SET_GPS_GLOBAL_ORIGIN before its EKF sets one)", vs.vehicle, apart, self.world_origin_from)
+                        "(SET_GPS_GLOBAL_ORIGIN before its EKF sets one)", vs.vehicle, apart, self.world_origin_from,
+                        ", from the journal" if self.world_origin_restored else "")
 
     def ask_origins(self, now: float) -> None:
         """Request GPS_GLOBAL_ORIGIN (MAV_CMD_REQUEST_MESSAGE 49) of each vehicle heard for

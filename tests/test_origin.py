@@ -251,3 +251,100 @@ def test_only_the_services_own_origin_request_acks_count_as_its_own(tmp_path):
         assert "refused command 512" in core.rejections[-1].reason
     finally:
         journal.close()
+
+
+# ------------------------------------------------------------------ across a restart: journaled, restored, republished
+
+def _origin_rows(journal) -> list[dict]:
+    import json
+    import sqlite3
+    with sqlite3.connect(journal) as db:
+        return [json.loads(p) for (p,) in db.execute("SELECT payload FROM events WHERE kind='origin' ORDER BY seq")]
+
+
+def test_a_restarted_service_publishes_its_restored_estimate_with_the_journaled_origin(tmp_path):
+    """A completed mission's service is restarted on its SQLite journal, the rover (SITL over
+    Zenoh, its clock going on) still up: the restored estimate carries the origin the journal
+    holds, before the rover is heard again. On a copy of the journal without its ``origin``
+    event (a journal of an older version) the restored estimate has none; the service learns it
+    from the rover (asking for it) and publishes the estimate again through it, though the
+    completed mission takes no step."""
+    import shutil
+    import sqlite3
+
+    m = Mission(tmp_path, steps=2)
+    m.sims = [SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=6, lockstep=False, params=OPOS), session=m.pair.b)]
+    old = tmp_path / "old.db"
+    est_key = keys.estimate("robustloc")
+    state_key = keys.service_queryable("robustloc", "state")
+    wire = _wire_origin(ORIGIN)
+    try:
+        m.start_sims()
+        with Service(m.config, session=m.pair.a) as svc:
+            assert svc.wait(timeout=90), "mission did not complete"
+            assert wait_until(lambda: m.estimates and m.estimates[-1].origin is not None, 10)
+        rows = _origin_rows(m.config.journal)
+        assert len(rows) == 1 and rows[0]["vehicle"] == 1 and rows[0]["origin"] == pytest.approx(wire, abs=1e-9)
+        shutil.copy(m.config.journal, old)
+        with sqlite3.connect(old) as db:
+            db.execute("DELETE FROM events WHERE kind='origin'")
+
+        before = len(m.estimates)
+        with Service(m.config, session=m.pair.a):
+            assert wait_until(lambda: len(m.estimates) > before, 10), "no restored estimate"
+            restored = m.estimates[before]
+            got = query_json(m.pair.b, est_key)
+        assert restored.origin == pytest.approx(wire, abs=1e-9)
+        assert got["origin"] == pytest.approx(list(wire), abs=1e-9)
+        assert len(_origin_rows(m.config.journal)) == 1   # restored, not journaled again
+
+        before = len(m.estimates)
+        with Service(m.config.with_changes({"journal": str(old)}), session=m.pair.a) as svc:
+            assert wait_until(lambda: len(m.estimates) > before, 10), "no restored estimate"
+            assert m.estimates[before].origin is None
+            assert wait_until(lambda: m.estimates[-1].origin is not None, 30), query_json(m.pair.b, state_key)
+            state = query_json(m.pair.b, state_key)
+            steps = svc.core.state()["mission"]["steps"]
+        m.stop_sims()
+    finally:
+        m.stop_sims()
+        m.close()
+    assert m.estimates[-1].origin == pytest.approx(wire, abs=1e-9)
+    assert state["mission"]["state"] == "completed" and steps == {1: 2}
+    assert m.estimates[-1].poses == m.estimates[before].poses   # the same estimate, now mapped
+    assert state["counters"]["command.request_origin"] >= 1
+    rows = _origin_rows(old)
+    assert len(rows) == 1 and rows[0]["origin"] == pytest.approx(wire, abs=1e-9)   # journaled when learnt
+
+
+def test_a_restored_origin_stays_the_world_frames_and_another_reported_is_counted(tmp_path):
+    """Over a real SQLite journal: the first accepted origin is journaled and a new core on the
+    journal restores it; the vehicle reporting another one then (its EKF origin moved while the
+    service was down) is counted and warned about, the journal's frame kept; an unreadable
+    journaled origin is refused and counted, and the origin learnt again."""
+    core, journal = _core(tmp_path)
+    _origin(core, 2, *ORIGIN)
+    journal.close()
+    core, journal = _core(tmp_path)
+    try:
+        first = _wire_origin(ORIGIN)
+        assert core.world_origin() == pytest.approx(first, abs=1e-9) and core.world_origin_from == 2
+        assert core.vehicles[2].origin is None            # not heard from since the restart
+        elsewhere = local_to_geodetic(30.0, 0.0, ORIGIN[0], ORIGIN[1])
+        _origin(core, 2, elsewhere[0], elsewhere[1])
+        assert core.counters["vehicle.origin_mismatch"] == 1
+        assert core.world_origin() == pytest.approx(first, abs=1e-9)
+        assert len(list(journal.events(("origin",)))) == 1
+        journal.append("origin", {"origin": ["north", 0, 0], "vehicle": 1}, vehicle=1)
+    finally:
+        journal.close()
+    import sqlite3
+    with sqlite3.connect(tmp_path / "j.db") as db:
+        db.execute("DELETE FROM events WHERE kind='origin' AND vehicle=2")
+    core, journal = _core(tmp_path)
+    try:
+        assert core.world_origin() is None and core.counters["restore.origin_refused"] == 1
+        _origin(core, 1, *ORIGIN)
+        assert core.world_origin() == pytest.approx(first, abs=1e-9)
+    finally:
+        journal.close()
