@@ -34,6 +34,7 @@ from robustloc.graphs.models import BEARING_NOISE_KINDS, BearingNoise, MotionNoi
 from robustloc.sim import telemetry
 from robustloc.sim.ardupilot import (MAX_TARGET_M, SAME_TARGET_M, MODES, POSITION_ONLY_MASK, STREAM_PARAMS, STREAMABLE, FailsafeAction,
                                      Mode)
+from robustloc.sim.mission import NAV_COMMANDS, MissionProtocol
 from robustloc.sim.params import Param, ParamTable, default_params, param_name, param_value_message
 from robustloc.sim.rover import Leg, LegKind, RoverMotion
 from robustloc.sim.scenarios import Scenario
@@ -110,6 +111,10 @@ class Rover(RoverMotion):
         #: the GUIDED destination (m, LOCAL_NED) since the last mode change; None: none given
         #: yet (Rover enters GUIDED stopped, with no destination to report)
         self.guided_target: np.ndarray | None = None
+        #: the flight plan a ground station uploads (the mission protocol), flown in AUTO
+        self.mission = MissionProtocol(self._mav, self._send, self._home_geodetic)
+        #: AUTO: the plan's item being flown, and which plan it is of (MissionProtocol.changed)
+        self.mission_seq, self._mission_plan = 1, 0
 
     # --- outputs -----------------------------------------------------------------------
 
@@ -158,6 +163,7 @@ class Rover(RoverMotion):
                 setter(self.system)
         self.mode = self._initial_mode()
         self.guided_target = None
+        self.mission.upload = None   # the plan is kept (in storage), a transfer under way is not
         self.streams.reset()
         self._last_stationary_bearing = None
         self._truth("reboot")
@@ -217,6 +223,7 @@ class Rover(RoverMotion):
             msg = self._build(name)
             if msg is not None:
                 self._send(msg)
+        self.mission.service(wall)
 
     def next_wall_deadline(self, wall: float) -> float:
         """Wall time (s) by which :meth:`service` should run again."""
@@ -225,6 +232,9 @@ class Rover(RoverMotion):
         rate = self.params["SIM_BRG_RATE"]
         if rate > 0 and self._last_stationary_bearing is not None:
             deadlines.append(self._last_stationary_bearing[1] + 1.0 / rate)
+        upload = self.mission.next_wall_deadline()
+        if upload is not None:
+            deadlines.append(upload)
         return min(deadlines)
 
     # --- telemetry ---------------------------------------------------------------------
@@ -237,9 +247,12 @@ class Rover(RoverMotion):
 
     def destination(self) -> np.ndarray | None:
         """Where the mode drives to, as Rover reports it (POSITION_TARGET_GLOBAL_INT): the
-        GUIDED target once one was given, home in RTL; None in every other mode."""
+        GUIDED target once one was given, home in RTL, the waypoint in AUTO while it drives
+        there; None in every other mode."""
         if self.mode == Mode.GUIDED:
             return self.guided_target
+        if self.mode == Mode.AUTO:
+            return None if self.leg is None else self.leg.belief_end
         return self.home if self.mode in (Mode.RTL, Mode.SMART_RTL) else None
 
     def _send_position(self) -> None:
@@ -283,8 +296,43 @@ class Rover(RoverMotion):
         self._send_position()
         self.streams.emitted("LOCAL_POSITION_NED", self.time_us, wall)
         self._take_bearing("arrival")
+        if self.mode == Mode.AUTO:
+            self.text(M.MAV_SEVERITY_INFO, f"Reached waypoint #{self.mission_seq}")
+            self._send(self._mav.mission_item_reached_encode(self.mission_seq))
+            self.mission_seq += 1
+            self._fly_plan(wall)
+            return
         self.text(M.MAV_SEVERITY_INFO, "Reached destination")
         self._send(self._mav.mission_item_reached_encode(0))
+
+    def _home_geodetic(self) -> tuple[float, float, float]:
+        """Home (lat deg, lon deg, alt m AMSL): the mission's item 0 on download."""
+        return (*telemetry.latlon(self.home, self.origin), self.origin[2])
+
+    def _fly_plan(self, wall: float) -> None:
+        """AUTO, armed and stopped: drive to the plan's next waypoint from :attr:`mission_seq`
+        (items that are not NAV_COMMANDS are passed over), MISSION_CURRENT naming it; after
+        the last, "Mission Complete" and the rover stays where it is, in AUTO."""
+        if self.mode != Mode.AUTO or not self.armed or self.leg is not None:
+            return
+        items = self.mission.items
+        while self.mission_seq < len(items) and (items[self.mission_seq].command not in NAV_COMMANDS
+                                                 or items[self.mission_seq].lat_lon is None):
+            self.mission_seq += 1
+        if self.mission_seq >= len(items):
+            if self.mission_seq == len(items):
+                self.mission_seq += 1   # said once
+                self.text(M.MAV_SEVERITY_INFO, "Mission Complete")
+            return
+        self._send(self._mav.mission_current_encode(self.mission_seq))
+        target = telemetry.north_east(*items[self.mission_seq].lat_lon, self.origin)
+        if float(np.max(np.abs(target))) > MAX_TARGET_M or self._start_leg(target, LegKind.AUTO).duration_us == 0:
+            if self.leg is None:   # out of range: passed over
+                self.mission_seq += 1
+                self._fly_plan(wall)
+                return
+            self.finish_leg()
+            self._arrived(wall)
 
     def bearing_noise(self) -> BearingNoise:
         """The goniometer's error model from the SIM_BRG_* parameters."""
@@ -306,10 +354,10 @@ class Rover(RoverMotion):
             return True
         mode = Mode(mode)
         name = mode.name
-        if mode == Mode.AUTO:
+        if mode == Mode.AUTO and not self.mission.present():
             self.text(M.MAV_SEVERITY_NOTICE, "No Mission. Can't set AUTO.")
             return False
-        if mode not in _SITL_MODES:
+        if mode not in _SITL_MODES and mode != Mode.AUTO:
             self.text(M.MAV_SEVERITY_WARNING, f"Mode change to {name} failed: unavailable in SITL")
             return False
         self._stop()
@@ -319,6 +367,10 @@ class Rover(RoverMotion):
             self._start_leg(self.home.copy(), LegKind.RTL)
         self.text(M.MAV_SEVERITY_INFO, f"Mode {name}" + ("" if reason == "GCS" else f" ({reason})"))
         self._send(self._build("HEARTBEAT"))
+        if mode == Mode.AUTO:
+            if self._mission_plan != self.mission.changed:   # a new plan starts at its first item
+                self.mission_seq, self._mission_plan = 1, self.mission.changed
+            self._fly_plan(time.monotonic())
         return True
 
     def arm(self, armed: bool) -> bool:
@@ -333,6 +385,7 @@ class Rover(RoverMotion):
             # the first look before moving: a bearing at the pose where the vehicle arms
             self._send_position()
             self._take_bearing("armed")
+            self._fly_plan(time.monotonic())
         else:
             self._stop()
             self.armed = False
@@ -574,8 +627,12 @@ class Rover(RoverMotion):
 
     def _on_mission_item_int(self, msg: Any, wall: float) -> None:
         """MISSION_ITEM_INT with current = 2: ArduPilot's "guided mode" waypoint (MAVProxy
-        ``guided``, QGroundControl's go-to); answered with MISSION_ACK."""
-        if msg.current != 2 or msg.command != M.MAV_CMD_NAV_WAYPOINT:
+        ``guided``, QGroundControl's go-to), answered with MISSION_ACK; any other is an item
+        of a flight plan's upload (:mod:`robustloc.sim.mission`)."""
+        if msg.current != 2:
+            self.mission.on_item(msg, wall)
+            return
+        if msg.command != M.MAV_CMD_NAV_WAYPOINT:
             self._send(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                                     M.MAV_MISSION_UNSUPPORTED, getattr(msg, "mission_type", 0)))
             return
@@ -584,9 +641,28 @@ class Rover(RoverMotion):
                                                 M.MAV_MISSION_ACCEPTED if ok else M.MAV_MISSION_ERROR,
                                                 getattr(msg, "mission_type", 0)))
 
+    def _on_mission_item(self, msg: Any, wall: float) -> None:
+        """MISSION_ITEM (lat, lon in degrees): an item of an upload."""
+        if msg.current != 2:
+            self.mission.on_item(msg, wall)
+        else:
+            self._send(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                    M.MAV_MISSION_UNSUPPORTED, getattr(msg, "mission_type", 0)))
+
+    def _on_mission_count(self, msg: Any, wall: float) -> None:
+        self.mission.on_count(msg, wall)
+
+    def _on_mission_clear_all(self, msg: Any, wall: float) -> None:
+        self.mission.on_clear_all(msg, wall)
+
     def _on_mission_request_list(self, msg: Any, wall: float) -> None:
-        self._send(self._mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0,
-                                                  getattr(msg, "mission_type", 0)))
+        self.mission.on_request_list(msg, wall)
+
+    def _on_mission_request_int(self, msg: Any, wall: float) -> None:
+        self.mission.on_request(msg, wall)
+
+    def _on_mission_request(self, msg: Any, wall: float) -> None:
+        self.mission.on_request(msg, wall)
 
     def _on_file_transfer_protocol(self, msg: Any, wall: float) -> None:
         self._send(telemetry.ftp_refusal(self._mav, msg))

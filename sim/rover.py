@@ -64,6 +64,7 @@ class LegKind(enum.Enum):
 
     GUIDED = "guided"   # a guided position target
     RTL = "rtl"         # return to launch (home)
+    AUTO = "auto"       # a waypoint of the uploaded flight plan
 
 
 @dataclass

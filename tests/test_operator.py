@@ -32,11 +32,11 @@ PAPER = PRESETS["paper-2016"]
 HOLD_FOR = 10.0   # s an operator's choice must stand with the service running
 
 
-def _mavproxy(tmp_path: Path, port: int) -> tuple[subprocess.Popen, Lines]:
+def _mavproxy(tmp_path: Path, port: int, modules: str = "mode,arm,cmdlong,misc") -> tuple[subprocess.Popen, Lines]:
     env = dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(tmp_path))
     proc = subprocess.Popen(
         [sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{port}", f"--state-basedir={tmp_path}",
-         "--default-modules=mode,arm,cmdlong,misc"],
+         f"--default-modules={modules}"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path)
     return proc, Lines(proc.stdout)
 
@@ -46,9 +46,10 @@ def _say(proc: subprocess.Popen, line: str) -> None:
     proc.stdin.flush()
 
 
-def _beside_mavproxy(tmp_path: Path, seed: int, scenario: str = "paper-2016", params=()):
-    """A service (real Zenoh) driving the SITL rover (real time), MAVProxy on the rover's UDP
-    output: (sessions, the service's config, the rover, MAVProxy, its output lines)."""
+def _beside_mavproxy(tmp_path: Path, seed: int, scenario: str = "paper-2016", params=(),
+                     modules: str = "mode,arm,cmdlong,misc"):
+    """A service (real Zenoh) driving the SITL rover (real time), MAVProxy (with ``modules``)
+    on the rover's UDP output: (sessions, the service's config, the rover, MAVProxy, its output lines)."""
     port = free_port("udp")
     pair = open_zenoh_pair()
     config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, scenario=scenario,
@@ -56,7 +57,7 @@ def _beside_mavproxy(tmp_path: Path, seed: int, scenario: str = "paper-2016", pa
     sitl = SitlVehicle(PRESETS[scenario], SitlConfig(vehicle=1, seed=seed, lockstep=False,
                                                      udp=(f"udpout:127.0.0.1:{port}",), params=params),
                        session=pair.b)
-    proc, out = _mavproxy(tmp_path, port)
+    proc, out = _mavproxy(tmp_path, port, modules)
     return pair, config, sitl, proc, out
 
 

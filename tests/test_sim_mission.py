@@ -1,0 +1,183 @@
+"""A ground station's flight plan on the SITL rover: the MAVLink mission protocol as ArduPilot
+answers it (sim/mission.py), and AUTO flying it.
+
+- Through real MAVProxy beside a running mission (the service over real Zenoh, the SITL on
+  MAVProxy's UDP link too): ``wp load`` of a small file completes (MISSION_ACK accepted) and
+  is no takeover; ``wp list`` reads the plan back; ``mode AUTO`` is the operator's, the
+  service yields at once and sends nothing while the rover flies the plan to its end.
+- In process, each message packed and parsed by pymavlink's codec: requests re-sent, an
+  item out of sequence, another station's upload refused, a stalled upload cancelled,
+  a download (MISSION_REQUEST too), a clear, AUTO refused without a plan."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from conftest import wait_until
+from robustloc.sim.ardupilot import AUTO
+from robustloc.service.daemon import Service
+from robustloc.sim import mission as mission_module
+from robustloc.sim.protocol import Rover
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.telemetry import DEFAULT_ORIGIN, latlon
+from test_operator import MAVPROXY, _beside_mavproxy, _close, _commands, _say
+
+PAPER = PRESETS["paper-2016"]
+#: waypoints (m, LOCAL_NED) of the operator's plan, near the paper-2016 mission
+WAYPOINTS = ((0.6, 0.4), (0.9, -0.3))
+
+
+def _plan_file(path, origin=DEFAULT_ORIGIN) -> list[tuple[float, float]]:
+    """A QGC WPL 110 file as MAVProxy's ``wp save`` writes it: home, then WAYPOINTS; their (lat, lon)."""
+    points = [latlon(np.array(p), origin) for p in WAYPOINTS]
+    lines = ["QGC WPL 110", f"0\t1\t0\t16\t0\t0\t0\t0\t{origin[0]:.7f}\t{origin[1]:.7f}\t{origin[2]:.2f}\t1"]
+    lines += [f"{i}\t0\t3\t16\t0\t0\t0\t0\t{lat:.7f}\t{lon:.7f}\t0.00\t1" for i, (lat, lon) in enumerate(points, 1)]
+    path.write_text("\n".join(lines) + "\n")
+    return points
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_mavproxy_uploads_a_plan_lists_it_and_its_auto_takes_the_rover_from_the_service(tmp_path):
+    pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=11, modules="mode,arm,cmdlong,misc,wp")
+    plan = tmp_path / "plan.txt"
+    points = _plan_file(plan)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs = svc.core.vehicles[1]
+            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: vs.steps >= 2, 30), "the mission did not start"
+            _say(proc, f"wp load {plan}")
+            assert out.wait_for("Got MISSION_ACK: TYPE_MISSION: ACCEPTED", 20), "\n".join(out.lines[-20:])
+            assert any("Loaded 3 waypoint" in line for line in out.lines), "\n".join(out.lines[-20:])
+            assert sitl.rover.mission.present() and len(sitl.rover.mission.items) == 3
+            # the upload changes nothing the rover does: no takeover, the mission goes on
+            steps = vs.steps
+            assert wait_until(lambda: vs.steps >= steps + 2, 30), (vs.control, vs.control_reason)
+            assert vs.control == "service" and svc.core.counters["mavlink.mission_ack_for_other"] >= 1
+            _say(proc, "wp list")
+            assert out.wait_for("Saved 3 waypoints", 20), "\n".join(out.lines[-20:])
+            listed = [line.split() for line in out.lines if line.startswith("16 3 ")]
+            assert len(listed) == 2, out.lines[-20:]
+            for row, (lat, lon) in zip(listed, points):
+                assert float(row[2]) == pytest.approx(lat, abs=1.5e-7) and float(row[3]) == pytest.approx(lon, abs=1.5e-7)
+            # AUTO: the operator's; the service yields at once and sends nothing while the plan is flown
+            _say(proc, "mode AUTO")
+            assert wait_until(lambda: vs.control == "paused-by-operator", 10), "\n".join(out.lines[-20:])
+            sent, steps = _commands(svc), vs.steps
+            assert sitl.state().mode == AUTO and sitl.state().armed
+
+            def at_the_end() -> bool:
+                rover = sitl.state()
+                return not rover.moving and math.dist(rover.believed[:2], WAYPOINTS[-1]) < 0.05
+            assert wait_until(at_the_end, 60), (sitl.state(), out.lines[-10:])
+            assert out.wait_for("Mission Complete", 10), "\n".join(out.lines[-20:])
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 2.0:   # it stays there, in AUTO, the service silent
+                assert sitl.state().mode == AUTO and not sitl.state().moving
+                time.sleep(0.05)
+            assert _commands(svc) == sent and vs.steps == steps and vs.control == "paused-by-operator"
+        sitl.stop()
+    finally:
+        _close(proc, pair)
+
+
+# ------------------------------------------------------------------ in process, through the codec
+
+class _Wire:
+    """A transport that packs each message with pymavlink's codec and parses it back."""
+
+    def __init__(self) -> None:
+        self.sent: list = []
+        self._mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        self._parser = M.MAVLink(None)
+
+    def send(self, msg) -> None:
+        self.sent.append(self._parser.decode(bytearray(msg.pack(self._mav))))
+
+    def of(self, kind: str) -> list:
+        return [m for m in self.sent if m.get_type() == kind]
+
+
+def _station(system: int = 255):
+    return M.MAVLink(None, srcSystem=system, srcComponent=190)
+
+
+def _give(rover: Rover, gcs, msg, wall: float) -> None:
+    rover.handle(gcs.decode(bytearray(msg.pack(gcs))), wall)
+
+
+def _item(gcs, seq: int, lat: float, lon: float, frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+    return gcs.mission_item_int_encode(1, 1, seq, frame, M.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0,
+                                       round(lat * 1e7), round(lon * 1e7), 0.0, M.MAV_MISSION_TYPE_MISSION)
+
+
+def test_the_mission_protocol_as_ardupilot_answers_it():
+    rover, wire = Rover(PAPER, seed=1), _Wire()
+    rover.transports.append(wire)
+    rover.start(0.0)
+    gcs, other = _station(), _station(254)
+    points = [latlon(np.array(p), rover.origin) for p in ((0.0, 0.0), *WAYPOINTS)]
+    assert not rover.set_mode(AUTO)                                  # no plan yet
+    _give(rover, gcs, gcs.mission_count_encode(1, 1, 3, M.MAV_MISSION_TYPE_MISSION), 1.0)
+    assert [r.seq for r in wire.of("MISSION_REQUEST_INT")] == [0]
+    assert wire.of("MISSION_REQUEST_INT")[-1].target_system == 255
+    rover.service(1.5)
+    assert len(wire.of("MISSION_REQUEST_INT")) == 1
+    rover.service(2.1)                                               # no item for more than 1 s: asked again
+    assert [r.seq for r in wire.of("MISSION_REQUEST_INT")] == [0, 0]
+    _give(rover, other, other.mission_count_encode(1, 1, 2, M.MAV_MISSION_TYPE_MISSION), 2.2)
+    assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_DENIED and wire.of("MISSION_ACK")[-1].target_system == 254
+    _give(rover, gcs, _item(gcs, 1, *points[1]), 2.3)                # out of sequence: refused, the upload goes on
+    assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_INVALID_SEQUENCE
+    for seq, p in enumerate(points):
+        _give(rover, gcs, _item(gcs, seq, *p), 2.4 + seq * 0.1)
+    assert [r.seq for r in wire.of("MISSION_REQUEST_INT")] == [0, 0, 1, 2]
+    ack = wire.of("MISSION_ACK")[-1]
+    assert (ack.type, ack.target_system, ack.mission_type) == (M.MAV_MISSION_ACCEPTED, 255, M.MAV_MISSION_TYPE_MISSION)
+    assert rover.mission.present() and rover.mission.upload is None
+    rover.service(20.0)                                              # done: nothing re-sent or cancelled
+    assert len(wire.of("MISSION_REQUEST_INT")) == 4 and wire.of("MISSION_ACK")[-1] is ack
+
+    # download: the count, each item; item 0 is home; MISSION_REQUEST answered in degrees
+    _give(rover, gcs, gcs.mission_request_list_encode(1, 1, M.MAV_MISSION_TYPE_MISSION), 21.0)
+    assert wire.of("MISSION_COUNT")[-1].count == 3
+    for seq in range(3):
+        _give(rover, gcs, gcs.mission_request_int_encode(1, 1, seq, M.MAV_MISSION_TYPE_MISSION), 21.1)
+    got = wire.of("MISSION_ITEM_INT")[-3:]
+    assert [g.seq for g in got] == [0, 1, 2]
+    assert (got[2].x, got[2].y) == (round(points[2][0] * 1e7), round(points[2][1] * 1e7))
+    home = latlon(rover.home, rover.origin)
+    assert (got[0].x, got[0].y) == (round(home[0] * 1e7), round(home[1] * 1e7))
+    _give(rover, gcs, gcs.mission_request_encode(1, 1, 1, M.MAV_MISSION_TYPE_MISSION), 21.2)
+    assert wire.of("MISSION_ITEM")[-1].x == pytest.approx(points[1][0], abs=4e-6)   # float32 degrees: ~4e-6 apart
+    _give(rover, gcs, gcs.mission_request_int_encode(1, 1, 3, M.MAV_MISSION_TYPE_MISSION), 21.3)
+    assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_INVALID_SEQUENCE
+    _give(rover, gcs, gcs.mission_request_list_encode(1, 1, M.MAV_MISSION_TYPE_FENCE), 21.4)
+    assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_UNSUPPORTED
+
+    # a stalled upload is cancelled; the plan before it stands
+    _give(rover, gcs, gcs.mission_count_encode(1, 1, 5, M.MAV_MISSION_TYPE_MISSION), 30.0)
+    rover.service(30.0 + mission_module.UPLOAD_TIMEOUT + 0.1)
+    assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_OPERATION_CANCELLED
+    assert rover.mission.upload is None and len(rover.mission.items) == 3
+
+    # AUTO flies it: armed, to each waypoint, MISSION_ITEM_REACHED for each
+    assert rover.set_mode(AUTO) and rover.arm(True)
+    assert rover.busy and wire.of("MISSION_CURRENT")[-1].seq == 1
+    for _ in range(100_000):   # 1000 s of driving at most; each arrival starts the next leg
+        if not rover.busy:
+            break
+        rover.advance(10_000, 40.0)
+    assert [r.seq for r in wire.of("MISSION_ITEM_REACHED")] == [1, 2]
+    assert rover.belief == pytest.approx(np.array(WAYPOINTS[-1]), abs=0.012)   # to the degE7 (1.1 cm)
+    texts = [bytes(t.text, "latin-1") if isinstance(t.text, str) else t.text for t in wire.of("STATUSTEXT")]
+    assert any(b"Mission Complete" in t for t in texts)
+
+    _give(rover, gcs, gcs.mission_clear_all_encode(1, 1, M.MAV_MISSION_TYPE_MISSION), 50.0)
+    assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_ACCEPTED and not rover.mission.present()
