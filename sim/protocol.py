@@ -320,17 +320,16 @@ class Rover(RoverMotion):
                                                  or items[self.mission_seq].lat_lon is None):
             self.mission_seq += 1
         if self.mission_seq >= len(items):
-            if self.mission_seq == len(items):
-                self.mission_seq += 1   # said once
+            if self.mission_seq == len(items):   # said once, at the end
+                self.mission_seq += 1
                 self.text(M.MAV_SEVERITY_INFO, "Mission Complete")
             return
         self._send(self._mav.mission_current_encode(self.mission_seq))
         target = telemetry.north_east(*items[self.mission_seq].lat_lon, self.origin)
-        if float(np.max(np.abs(target))) > MAX_TARGET_M or self._start_leg(target, LegKind.AUTO).duration_us == 0:
-            if self.leg is None:   # out of range: passed over
-                self.mission_seq += 1
-                self._fly_plan(wall)
-                return
+        if float(np.max(np.abs(target))) > MAX_TARGET_M:   # no valid lat/lng: passed over
+            self.mission_seq += 1
+            self._fly_plan(wall)
+        elif self._start_leg(target, LegKind.AUTO).duration_us == 0:
             self.finish_leg()
             self._arrived(wall)
 
@@ -368,7 +367,8 @@ class Rover(RoverMotion):
         self.text(M.MAV_SEVERITY_INFO, f"Mode {name}" + ("" if reason == "GCS" else f" ({reason})"))
         self._send(self._build("HEARTBEAT"))
         if mode == Mode.AUTO:
-            if self._mission_plan != self.mission.changed:   # a new plan starts at its first item
+            # a new plan, or one flown to its end, starts at its first item (ArduPilot's resume)
+            if self._mission_plan != self.mission.changed or self.mission_seq >= len(self.mission.items):
                 self.mission_seq, self._mission_plan = 1, self.mission.changed
             self._fly_plan(time.monotonic())
         return True

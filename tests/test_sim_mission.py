@@ -19,7 +19,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from conftest import wait_until
-from robustloc.sim.ardupilot import AUTO
+from robustloc.sim.ardupilot import AUTO, HOLD
 from robustloc.service.daemon import Service
 from robustloc.sim import mission as mission_module
 from robustloc.sim.protocol import Rover
@@ -178,6 +178,10 @@ def test_the_mission_protocol_as_ardupilot_answers_it():
     assert rover.belief == pytest.approx(np.array(WAYPOINTS[-1]), abs=0.012)   # to the degE7 (1.1 cm)
     texts = [bytes(t.text, "latin-1") if isinstance(t.text, str) else t.text for t in wire.of("STATUSTEXT")]
     assert any(b"Mission Complete" in t for t in texts)
+
+    # flown to its end: AUTO again (after a HOLD) flies it again from its first item
+    assert rover.set_mode(HOLD) and rover.set_mode(AUTO)
+    assert rover.busy and wire.of("MISSION_CURRENT")[-1].seq == 1
 
     _give(rover, gcs, gcs.mission_clear_all_encode(1, 1, M.MAV_MISSION_TYPE_MISSION), 50.0)
     assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_ACCEPTED and not rover.mission.present()
