@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import select
 import socket
 import threading
@@ -75,6 +76,10 @@ class TcpProxy:
             except OSError:
                 client.close()
                 continue
+            # the 2 s are the connect's only: bounding each sendall too would cut a link whose far
+            # end reads nothing for 2 s (a service slowed by a loaded machine), where a real link
+            # holds the data back (TCP's back-pressure); only cut() cuts
+            up.settimeout(None)
             with self._lock:
                 self._socks += [client, up]
                 self.connections += 1
@@ -192,6 +197,37 @@ class LinkRig:
             self.proxy.close()
             self.b.close()
             self.a.close()
+
+
+def test_the_proxy_holds_back_the_data_of_a_far_end_that_reads_slowly_and_cuts_only_when_told():
+    """The rig itself: a far end that reads nothing for 3 s (a service a loaded machine slows,
+    with a burst of frames coming back after an outage) holds the data back, as a TCP link
+    does; every byte arrives, in order, on the one connection. A link the proxy cut by itself
+    would be a fault no test asked for: its gets in flight end with no reply, and the
+    session has no peer until it reconnects."""
+    with socket.create_server(("127.0.0.1", 0)) as srv:
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)   # small: the proxy's sends must wait
+        proxy = TcpProxy(srv.getsockname()[1])
+        client = socket.create_connection(("127.0.0.1", proxy.port), timeout=10)
+        far = None
+        try:
+            far, _ = srv.accept()
+            far.settimeout(10)
+            data = os.urandom(16 << 20)   # more than the path's socket buffers hold
+            sender = threading.Thread(target=client.sendall, args=(data,), daemon=True)
+            sender.start()
+            time.sleep(3.0)   # the far end reads nothing for 3 s: the scenario, not a wait
+            got = bytearray()
+            while len(got) < len(data) and (chunk := far.recv(1 << 20)):
+                got += chunk
+            sender.join(10)
+            assert len(got) == len(data) and got == data, f"{len(got)} of {len(data)} bytes came through"
+            assert proxy.connections == 1
+        finally:
+            for s in (client, far):
+                if s is not None:
+                    s.close()
+            proxy.close()
 
 
 @pytest.mark.parametrize("auto_resume", [True, False])
