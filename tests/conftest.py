@@ -82,21 +82,41 @@ def pipe_so_far(pipe) -> str:
 
 
 def query_json(session: zenoh.Session, key: str, payload: dict | None = None, timeout: float = 5.0) -> dict:
-    """The first reply of a Zenoh get on ``key`` (with a JSON ``payload``), decoded from JSON.
+    """The first good reply of a Zenoh get on ``key`` (with a JSON ``payload``), decoded from JSON.
 
-    A get that reaches no queryable ends at once with no reply (the session has not yet
-    learnt of a service started a moment before, as ``robustloc client`` also meets): it is
-    sent again, for up to REACH_TIMEOUT s. A get that reached the service is never repeated
-    (a command must not be given twice)."""
+    A get that ends with no reply reached no queryable (the session has not yet learnt of a
+    service started a moment before, as ``robustloc client`` also meets; or its link is down)
+    or lost its link on the way: it is sent again, for up to REACH_TIMEOUT s. So is a read (no
+    payload) that Zenoh timed out: reading twice changes nothing. A write that Zenoh timed out
+    may have reached the service and is not repeated (a command must not be given twice).
+    Fails saying what the gets met: no reply (with the session's peer or without one), Zenoh's
+    timeout, or an error reply."""
     kwargs = {} if payload is None else {"payload": json.dumps(payload).encode()}
-    deadline = time.monotonic() + max(timeout, REACH_TIMEOUT)
-    while not (replies := list(session.get(key, timeout=timeout, **kwargs))) and time.monotonic() < deadline:
+    start = time.monotonic()
+    deadline = start + max(timeout, REACH_TIMEOUT)
+    met: dict[str, int] = {}
+    while True:
+        sent = time.monotonic()
+        replies = list(session.get(key, timeout=timeout, **kwargs))
+        took = time.monotonic() - sent
+        good = next((r.ok for r in replies if r.ok is not None), None)
+        if good is not None:
+            return json.loads(good.payload.to_bytes())
+        errors = [r.err.payload.to_bytes().decode(errors="replace") for r in replies if r.err is not None]
+        if not errors:
+            outcome = "no reply, " + ("with a peer" if list(session.info.peers_zid()) else "no peer")
+        else:
+            outcome = "Zenoh's timeout" if errors == ["Timeout"] else f"error reply {errors[0][:300]!r}"
+        met[outcome] = met.get(outcome, 0) + 1
+        if (errors and not (payload is None and outcome == "Zenoh's timeout")) or time.monotonic() >= deadline:
+            break
         time.sleep(0.05)
-    assert replies, f"no reply on {key}"
-    return json.loads(replies[0].ok.payload.to_bytes())
+    total, gets = sum(met.values()), ", ".join(f"{n} {outcome}" for outcome, n in met.items())
+    raise AssertionError(f"no reply on {key}: {total} get{'s' * (total != 1)} in {time.monotonic() - start:.1f} s "
+                         f"({gets}; the last ended {took:.2f} s after it was sent)")
 
 
-#: s a test's get is sent again while it reaches no queryable (query_json)
+#: s a test's get is sent again while it ends with no reply, or a read with Zenoh's timeout (query_json)
 REACH_TIMEOUT = 20.0
 
 
