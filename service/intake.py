@@ -383,10 +383,14 @@ class BearingIntake:
                           gap: tuple[float, float, float] | None, bound: float, least: float | None) -> None:
         """Refuse ``b``, whose placement (:meth:`_placement`: ``bound`` m) is more than it can
         tell: counted by where it fell (:meth:`_placed_sigma`), its reason said."""
-        tell = (f"more than the {self._tolerance():.3g} m its bearing tells (no range of the source yet)"
-                if least is None or least <= 0 else
-                f"more than its bearing can tell at {least:.3g} m (the least range the estimate allows) with "
-                f"a sigma of at most {PLACEMENT_SIGMA_MAX:.3g} rad")
+        if least is None:
+            tell = f"more than the {self._tolerance():.3g} m its bearing tells (no range of the source yet)"
+        elif least <= 0:   # the source may be where it was: no sigma covers an offset there
+            tell = (f"more than the {self._tolerance():.3g} m its bearing tells (the estimate allows the source "
+                    "where it was: 2 sigma of it reach there)")
+        else:
+            tell = (f"more than its bearing can tell at {least:.3g} m (the least range the estimate allows) with "
+                    f"a sigma of at most {PLACEMENT_SIGMA_MAX:.3g} rad")
         who = f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s"
         error = bound - (0.0 if late is None else late[2])
         if late is not None and error <= 0.0:   # at a sample, or where the vehicle stood: its pose alone

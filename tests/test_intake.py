@@ -601,6 +601,51 @@ def test_a_bearing_between_two_samples_of_the_vehicles_own_cadence_is_held_to_th
         _assert_same(_state(restored.est), live)
 
 
+def test_a_bearing_placed_where_the_estimate_allows_the_source_says_so_not_that_it_has_no_range(tmp_path):
+    """A rover driving 1 m/s past a source 0.71 m off its track, LOCAL_POSITION_NED at 1 Hz,
+    a bearing (sigma 0.3 rad) at each sample: at 6 s (at 5 m) the source has a range. The
+    next sample, at 7 s, has the rover turned towards it (5, 0.35); a bearing mid-way
+    (0.75 m off at 6 m/s²) is where the estimate's 2 sigma reach the source (its least
+    range below 0): no sigma covers an offset there, so it is refused, and its reason says
+    that, not "no range of the source yet", which the snapshot contradicts."""
+    from robustloc.graphs.criteria import covariance_criteria
+
+    source = (5.0, 0.71)
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    mav = _mav(1)
+
+    def position(core, t: float, x: float, y: float) -> None:
+        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), x, y, 0, 1.0, 0, 0)),
+                            10.0)
+
+    def bearing(core, t: float, at: tuple[float, float], seq: int) -> None:
+        az = math.atan2(source[1] - at[1], source[0] - at[0])
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=az, frame="world", sigma=0.3,
+                                               seq=seq).to_bytes(), 10.0)
+        core.flush(10.0)
+
+    with Journal(config.journal) as journal:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        for k in range(1, 7):
+            position(core, float(k), k - 1.0, 0.0)
+            bearing(core, float(k), (k - 1.0, 0.0), k)
+        snap = core.snapshot
+        assert snap.known_cov is not None   # the source has a range
+        position(core, 7.0, 5.0, 0.35)
+        at = (5.0, 0.175)   # interpolated at 6.5 s
+        assert math.hypot(snap.source[0] - at[0], snap.source[1] - at[1]) \
+            < 2.0 * float(covariance_criteria(snap.known_cov)["e"])   # the least range is below 0
+        n = journal.count("bearing")
+        bearing(core, 6.5, at, 7)
+        assert journal.count("bearing") == n and core.counters["bearing.off_its_samples"] == 1
+        reason = core.rejections[-1].reason
+        assert "timestamp 6.500 s falls between its telemetry samples of 6.000 s and 7.000 s" in reason, reason
+        assert "no range of the source yet" not in reason and "the estimate allows the source where it was" \
+            in reason, reason
+
+
 def test_a_bearing_in_a_gap_is_placed_when_its_sigma_times_the_range_bounds_the_interpolation(tmp_path):
     """paper-2016's step (1 cm: an arrival tolerance of 1 mm), a rover driving 0.1 m/s with
     LOCAL_POSITION_NED at 4 Hz and a goniometer at 4 Hz, the source ~1 m away: once the
