@@ -113,7 +113,7 @@ class ServiceConfig:
     journal: str = "robustloc-journal.db"   # SQLite journal (WAL, synchronous=FULL)
     system_id: int = SERVICE_SYSTEM_ID      # our MAVLink system id: not a ground station's 255
     component_id: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER (a companion computer)
-    autopilot_component: int = 1            # the vehicles' autopilot's component id (PX4's MAV_COMP_ID; ArduPilot: 1)
+    autopilot_component: int = 1            # the vehicles' autopilot's component id (ArduPilot's: 1; a PX4 is refused whatever it is)
     autostart: bool = True                  # start the mission as soon as a vehicle is ready
     rounds: bool = False                    # a fleet in lockstep rounds: the update waits for every driven vehicle's report
     on_complete: str = "hold"               # at the mission's end (and on shutdown): hold | disarm | rtl | none
