@@ -79,7 +79,27 @@ class RequestMessage:
     msg_id: int
 
 
-Command = SetMode | Arm | GoTo | RequestMessage
+@dataclass(frozen=True)
+class MessageInterval:
+    """Ask for message ``msg_id`` every ``interval_us`` us on this link
+    (``MAV_CMD_SET_MESSAGE_INTERVAL``, ArduPilot 4.0 on): acked; it lasts until the
+    autopilot reboots or a station on the link sets the message's rate again."""
+
+    msg_id: int
+    interval_us: int
+
+
+@dataclass(frozen=True)
+class DataStream:
+    """Ask for a stream group (``MAV_DATA_STREAM_*``) at ``rate_hz`` on this link
+    (REQUEST_DATA_STREAM, the message older ArduPilot takes instead of
+    SET_MESSAGE_INTERVAL): never acked, it sets the link's SRn_ rate of the group."""
+
+    stream_id: int
+    rate_hz: int
+
+
+Command = SetMode | Arm | GoTo | RequestMessage | MessageInterval | DataStream
 
 _TARGET = M.MAVLink_set_position_target_local_ned_message
 #: the attributes pymavlink's constructor gives every GoTo's message (frame, type mask,
@@ -121,6 +141,11 @@ def encode(mav: M.MAVLink, vehicle: int, cmd: Command, component: int = AUTOPILO
     if isinstance(cmd, RequestMessage):
         return mav.command_long_encode(vehicle, component, M.MAV_CMD_REQUEST_MESSAGE, 0, cmd.msg_id,
                                        0, 0, 0, 0, 0, 0)
+    if isinstance(cmd, MessageInterval):
+        return mav.command_long_encode(vehicle, component, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, cmd.msg_id,
+                                       cmd.interval_us, 0, 0, 0, 0, 0)
+    if isinstance(cmd, DataStream):
+        return mav.request_data_stream_encode(vehicle, component, cmd.stream_id, cmd.rate_hz, 1)
     raise TypeError(f"not an autopilot command: {cmd!r}")
 
 #: HEARTBEAT types of what is no vehicle's autopilot, whatever component it sends from: a

@@ -72,6 +72,9 @@ DURATIONS = {
 }
 #: m/s²: the largest max_acceleration (10 g: no ground vehicle the service drives reaches it)
 MAX_ACCELERATION = 100.0
+#: Hz: the telemetry rates the service may ask a vehicle for (0: it asks for none). Below 1 Hz
+#: is no ask (ArduPilot's least stock SRn_ rate); above 50 Hz no SRn_ parameter goes
+TELEMETRY_RATE_HZ = (1.0, 50.0)
 RUNTIME_KEYS = ("criterion", "candidates", "step", "refine", "guard", "max_steps", "covariance_budget",
                 "plan_candidates")
 ZENOH_KEYS = ("mode", "listen", "connect", "config_file", "multicast_scouting")
@@ -109,6 +112,7 @@ class ServiceConfig:
     backlog_grace: float = 10.0             # s of its own push-back on input not held against a vehicle's link
     reorder_window: float = 1.0             # s: older bearings within it are inserted in order
     max_acceleration: float = 6.0           # m/s²: vehicles' largest, speed change and turn together; 0 = unknown
+    telemetry_rate_hz: float = 4.0          # Hz of LOCAL_POSITION_NED and ATTITUDE asked of a slower vehicle; 0 = ask none
     sigma_floor: float = -1.0               # rad: least bearing std used; -1 = the scenario's; 0 = trust the sensor
     journal: str = "robustloc-journal.db"   # SQLite journal (WAL, synchronous=FULL)
     system_id: int = SERVICE_SYSTEM_ID      # our MAVLink system id: not a ground station's 255
@@ -278,6 +282,10 @@ def _validate(c: ServiceConfig) -> None:
             raise ConfigError(f"{name} must be a finite non-negative number, got {v}")
     if not (math.isfinite(c.max_acceleration) and 0 <= c.max_acceleration <= MAX_ACCELERATION):
         raise ConfigError(f"max_acceleration must be in [0, {MAX_ACCELERATION:g}] m/s², got {c.max_acceleration:g}")
+    lo, hi = TELEMETRY_RATE_HZ
+    if not (math.isfinite(c.telemetry_rate_hz) and (c.telemetry_rate_hz == 0 or lo <= c.telemetry_rate_hz <= hi)):
+        raise ConfigError(f"telemetry_rate_hz must be 0 (ask for none) or in [{lo:g}, {hi:g}] Hz, "
+                          f"got {c.telemetry_rate_hz:g}")
     for name, (positive, hi) in DURATIONS.items():
         v = getattr(c, name)
         if not (math.isfinite(v) and (0 < v if positive else 0 <= v) and v <= hi):

@@ -500,7 +500,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
 
     def tick(self, now: float) -> None:
         """Periodic work: heartbeat loss, command retries, arrival and bearing timeouts, the
-        vehicles' EKF origins, the coalesced diagnostics.
+        vehicles' EKF origins and telemetry rates, the coalesced diagnostics.
 
         While the service is behind on its input (its queue full: the transport holds
         inputs upstream, a vehicle's heartbeat, acks and an operator's mode change among
@@ -511,6 +511,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.input_behind = self.behind_until() == math.inf
         if not self.input_behind:   # its answer would only queue behind the backlog
             self.ask_origins(now)
+            self.ask_telemetry_rates(now)
         if self._suppressed:
             self.publish_suppressed()
         self.say_gate_restarts(now)

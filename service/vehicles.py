@@ -74,6 +74,8 @@ from robustloc.bridges.autopilot import (
     MissionAck,
     MissionRequest,
     ReportedTarget,
+    DataStream,
+    MessageInterval,
     RequestMessage,
     SetMode,
     TAKEOVER_COMMANDS,
@@ -112,6 +114,16 @@ MISSED_WINDOW = 60.0
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
+#: the telemetry the service reads at its rate (``telemetry_rate_hz``): message id -> the
+#: REQUEST_DATA_STREAM group that holds it on ArduPilot (SRn_POSITION, SRn_EXTRA1)
+RATE_MESSAGES = {M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: M.MAV_DATA_STREAM_POSITION,
+                 M.MAVLINK_MSG_ID_ATTITUDE: M.MAV_DATA_STREAM_EXTRA1}
+#: times (one per ``command_retry``) the rate is asked for while its COMMAND_ACKs have not come
+RATE_REQUESTS = 3
+#: samples of a message whose median interval tells the rate the vehicle sends it at
+RATE_SAMPLES = 5
+#: a message whose median interval is within this factor of the one asked for is at the rate already
+RATE_SLACK = 1.25
 #: GUIDED / arm commands (one per ``command_retry``) a vehicle may take without becoming
 #: ready before health says so (``vehicles_not_ready``): its pre-arm checks fail, or it
 #: ignores the commands
@@ -185,6 +197,12 @@ def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
     return (sensor, seq, time) if seq else (sensor, 0, time, azimuth)
 
 
+def median_gap(times: list[float]) -> float:
+    """The median of the increasing intervals between ``times`` (s); 0 without one."""
+    gaps = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
+    return gaps[len(gaps) // 2] if gaps else 0.0
+
+
 def interpolation_error(max_acceleration: float, since: float, until: float) -> float:
     """m: the farthest a vehicle whose acceleration (speeding up, braking or turning) never
     exceeds ``max_acceleration`` m/s² can be from the point interpolated linearly between
@@ -250,6 +268,13 @@ class VehicleState:
     origin_wall: float | None = None  # wall of its first heartbeat, then of the last request for the origin
     origin_requests: int = 0
     origin_asked: bool = False        # the service's request for the origin awaits its COMMAND_ACK
+    attitude_times: deque = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))   # its ATTITUDEs' clock s
+    #: the telemetry rate (VehicleControl.ask_telemetry_rates): the message ids found at it or
+    #: answered, those asked for and not yet acked, requests sent, wall s of the last
+    rate_settled: set = field(default_factory=set)
+    rate_pending: tuple = ()
+    rate_requests: int = 0
+    rate_wall: float = -math.inf
     unmapped: list = field(default_factory=list)   # Unix-stamped Bearings before the first SYSTEM_TIME
     bearings_used: int = 0           # its bearings the estimator took (its first look is one)
     bearings_refused: int = 0        # its bearings refused since it last had one accepted
@@ -434,11 +459,17 @@ class VehicleState:
         newest = self.telemetry[-1]
         if self._period[0] is newest:   # the cache keeps the sample alive: no other can be it
             return self._period[1]
-        times = [self.telemetry[i][0] for i in range(max(0, n - 9), n)]
-        gaps = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
-        period = gaps[len(gaps) // 2] if gaps else 0.0
+        period = median_gap([self.telemetry[i][0] for i in range(max(0, n - 9), n)])
         self._period = (newest, period)
         return period
+
+    def sent_every(self, msg_id: int) -> float | None:
+        """s (vehicle clock) between the vehicle's ``msg_id`` (one of RATE_MESSAGES) as it
+        sends them now: the median interval of its last RATE_SAMPLES; None before those came."""
+        n = len(self.telemetry)
+        times = [self.telemetry[i][0] for i in range(max(0, n - RATE_SAMPLES), n)] \
+            if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED else list(self.attitude_times)
+        return median_gap(times) if len(times) >= RATE_SAMPLES else None
 
     @property
     def telemetry_time(self) -> float:
@@ -570,6 +601,8 @@ class VehicleControl:
                 self._clock_back(vs, tm.time, now, arrived)
             if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:
                 vs.yaw = tm.yaw
+                if math.isfinite(tm.time) and (not vs.attitude_times or tm.time > vs.attitude_times[-1]):
+                    vs.attitude_times.append(tm.time)
                 vs.attitude_seen = True
                 if not vs.registered and vs.first_position is not None and vs.link != Link.REBOOTED:
                     self._register_and_release(vs, now)
@@ -593,6 +626,8 @@ class VehicleControl:
                 if not tm.accepted:
                     self.reject("mavlink", f"vehicle {vehicle} refused the request for its GPS_GLOBAL_ORIGIN: "
                                            f"result {tm.result}")
+            elif tm.command == M.MAV_CMD_SET_MESSAGE_INTERVAL and vs.rate_pending:
+                self._on_rate_ack(vs, tm)
             elif not tm.accepted:
                 if vs.own_change is not None and tm.command in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM):
                     vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
@@ -796,6 +831,79 @@ class VehicleControl:
             vs.origin_wall, vs.origin_requests, vs.origin_asked = now, vs.origin_requests + 1, True
             self.counters["command.request_origin"] += 1
             self._send_command(vs, RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN))
+
+    def ask_telemetry_rates(self, now: float) -> None:
+        """Ask each vehicle for the telemetry the service reads (RATE_MESSAGES: its
+        LOCAL_POSITION_NED and ATTITUDE) at ``telemetry_rate_hz`` with
+        MAV_CMD_SET_MESSAGE_INTERVAL, each once it has sent RATE_SAMPLES of it, and only if
+        it sends it slower than that (RATE_SLACK): a rate a ground station on the link asked
+        for is never lowered. Of a vehicle whose link is configuring, ready or
+        connected, whose clock was seen to go on, and that is the service's (never of one
+        an operator took over). The request goes again every ``command_retry`` s while its
+        COMMAND_ACKs have not come, at most RATE_REQUESTS times (:meth:`_on_rate_ack`)."""
+        rate = self.config.telemetry_rate_hz
+        if rate <= 0:
+            return
+        interval = 1.0 / rate
+        for vs in self.vehicles.values():
+            if vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
+                    or vs.control != Control.SERVICE or not vs.clock_checked \
+                    or now - vs.rate_wall < self.config.command_retry:
+                continue
+            if vs.rate_pending:
+                if vs.rate_requests >= RATE_REQUESTS:   # no answer: asked enough (no retry storm)
+                    vs.rate_settled.update(vs.rate_pending)
+                    vs.rate_pending, vs.rate_requests = (), 0
+                    self.counters["vehicle.message_interval_unanswered"] += 1
+                    self.reject("mavlink", f"vehicle {vs.vehicle} did not answer SET_MESSAGE_INTERVAL "
+                                           f"({RATE_REQUESTS} times): its telemetry stays at its own rate")
+                    continue
+                slow = vs.rate_pending
+            else:
+                slow = []
+                for m in RATE_MESSAGES:
+                    every = None if m in vs.rate_settled else vs.sent_every(m)
+                    if every is None:   # settled, or its rate not known yet (none sent: none read)
+                        continue
+                    if every > interval * RATE_SLACK:
+                        slow.append(m)
+                    else:
+                        vs.rate_settled.add(m)
+                        self.counters["vehicle.telemetry_rate_met"] += 1
+                if not slow:
+                    continue
+                slow = tuple(slow)
+            vs.rate_pending, vs.rate_requests, vs.rate_wall = slow, vs.rate_requests + 1, now
+            for m in slow:
+                self.counters["command.set_message_interval"] += 1
+                self._send_command(vs, MessageInterval(m, int(round(interval * 1e6))))
+
+    def _on_rate_ack(self, vs: VehicleState, ack: CommandAck) -> None:
+        """The COMMAND_ACK of one of the service's SET_MESSAGE_INTERVAL (:meth:`ask_telemetry_rates`;
+        the ack does not say of which message: they are answered in order). Counted by its
+        result (``vehicle.message_interval_accepted``, ``_unsupported``, ``_denied``, ...);
+        any but ACCEPTED refused on diagnostics with its name. UNSUPPORTED (ArduPilot before
+        4.0 has no such command) falls back to REQUEST_DATA_STREAM of the message's group,
+        once. Not asked again (a reboot takes the vehicle out of the mission for good)."""
+        msg_id, vs.rate_pending = vs.rate_pending[0], vs.rate_pending[1:]
+        vs.rate_settled.add(msg_id)
+        if not vs.rate_pending:
+            vs.rate_requests = 0
+        result = M.enums["MAV_RESULT"][ack.result].name.removeprefix("MAV_RESULT_") \
+            if ack.result in M.enums["MAV_RESULT"] else str(ack.result)
+        self.counters[f"vehicle.message_interval_{result.lower()}"] += 1
+        if ack.accepted:
+            return
+        name = M.mavlink_map[msg_id].msgname
+        rate = self.config.telemetry_rate_hz
+        if ack.result == M.MAV_RESULT_UNSUPPORTED:
+            self.counters["command.request_data_stream"] += 1
+            self._send_command(vs, DataStream(RATE_MESSAGES[msg_id], math.ceil(rate)))
+            fallback = f"asked with REQUEST_DATA_STREAM (group {RATE_MESSAGES[msg_id]}) instead"
+        else:
+            fallback = "its telemetry stays at its own rate"
+        self.reject("mavlink", f"vehicle {vs.vehicle} refused SET_MESSAGE_INTERVAL of {name} at {rate:g} Hz: "
+                               f"{result}; {fallback}")
 
     def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float, arrived: float) -> None:
         """The autopilot's heartbeat, taken at ``now``, that arrived at ``arrived`` (clock s)."""

@@ -36,6 +36,7 @@ _MANUAL_MODES = (Mode.MANUAL, Mode.ACRO, Mode.STEERING)
 _GUIDED_FLAG_MODES = (Mode.AUTO, Mode.RTL, Mode.SMART_RTL, Mode.GUIDED, Mode.LOITER, Mode.FOLLOW, Mode.SIMPLE,
                       Mode.CIRCLE)
 _HEARTBEAT_US = 1_000_000  # HEARTBEAT at 1 Hz unless a GCS sets its interval
+_MAX_INTERVAL_US = 60_000_000  # the longest interval ArduPilot takes (a longer one is 60 s)
 
 # MAVLink FTP opcodes / errors (only what the refusal needs)
 _FTP_TERMINATE, _FTP_RESET, _FTP_ACK, _FTP_NAK = 1, 2, 128, 129
@@ -237,19 +238,21 @@ class Streams:
         return int(1e6 / rate) if rate > 0 else 0
 
     def set_interval(self, msg_id: float, interval_us: float) -> int:
-        """MAV_CMD_SET_MESSAGE_INTERVAL: -1 off, 0 default rate, > 0 us (at least 1 ms); MAV_RESULT."""
+        """MAV_CMD_SET_MESSAGE_INTERVAL as ArduPilot's GCS_MAVLINK::set_message_interval
+        takes it: param2 as an int32 us, -1 off, 0 the default rate, any other below 1 ms
+        (another negative too) 1 ms, above 60 s 60 s, else whole ms; FAILED for a message
+        it does not stream; MAV_RESULT."""
         name = msg_name(msg_id)
         if name not in STREAMABLE or not math.isfinite(interval_us):
             return M.MAV_RESULT_FAILED
-        if interval_us == -1:
+        us = int(max(min(interval_us, 2**31 - 1), -(2**31)))   # (int32_t)param2
+        if us == -1:
             self.intervals[name] = 0
-        elif interval_us == 0:  # default rate
+        elif us == 0:  # default rate
             self.intervals[name] = _HEARTBEAT_US if name == "HEARTBEAT" else next(
                 self._param_interval(p) for p, names in STREAM_PARAMS.items() if name in names)
-        elif interval_us > 0:
-            self.intervals[name] = max(int(interval_us), 1000)
         else:
-            return M.MAV_RESULT_DENIED
+            self.intervals[name] = 1000 if us < 1000 else min(us, _MAX_INTERVAL_US) // 1000 * 1000
         return M.MAV_RESULT_ACCEPTED
 
     def request_data_stream(self, stream_id: int, rate: float) -> None:

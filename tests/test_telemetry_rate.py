@@ -1,0 +1,216 @@
+"""The service asks a vehicle for the telemetry rate it needs (``telemetry_rate_hz``).
+
+- Over real Zenoh, the SITL at a stock Rover's 1 Hz (SR0_POSITION, SR0_EXTRA1): the service
+  sends MAV_CMD_SET_MESSAGE_INTERVAL for LOCAL_POSITION_NED and ATTITUDE, the SITL acks
+  them, and a ground station on the link reads the new interval (GET_MESSAGE_INTERVAL) and
+  sees the positions come at it.
+- The SITL at 10 Hz (faster than asked): nothing is sent, the interval stays 10 Hz.
+- With a core driven by hand: UNSUPPORTED (ArduPilot before 4.0) falls back to
+  REQUEST_DATA_STREAM once, DENIED is named on diagnostics; an unanswered request goes
+  RATE_REQUESTS times, then no more; 0 asks for nothing.
+- The setting is validated: one line, nothing written.
+"""
+
+from __future__ import annotations
+
+import pytest
+from conftest import open_zenoh_pair, query_json, wait_until
+from pymavlink.dialects.v20 import ardupilotmega as M
+from test_faults_reboot import Rovers
+from test_service import PAPER
+
+from robustloc.bridges import keys
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.cli import main
+from robustloc.errors import ConfigError
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.service.vehicles import RATE_REQUESTS, RATE_SAMPLES
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+POS, ATT = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE
+
+
+def _interval(station: MavlinkLink, msg_id: int) -> int:
+    """The SITL's interval (us) of ``msg_id`` on the link, as a ground station reads it."""
+    station.send(station.mav.command_long_encode(1, 1, M.MAV_CMD_GET_MESSAGE_INTERVAL, 0, msg_id, 0, 0, 0, 0, 0, 0))
+    reply = station.recv_match("MESSAGE_INTERVAL", timeout=10, condition=lambda m: m.message_id == msg_id)
+    assert reply is not None, f"no MESSAGE_INTERVAL of {msg_id}"
+    return reply.interval_us
+
+
+def _live(tmp_path, sitl_params, rate: float):
+    """The service (autostart off: the rover stays idle) and the SITL on one Zenoh pair, a
+    ground station beside them; returns the service's state once ``done(state)`` holds."""
+    pair = open_zenoh_pair()
+    sim = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=7, lockstep=False, params=sitl_params), session=pair.b)
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, telemetry_rate_hz=rate)
+    return pair, sim, config
+
+
+def _counters(pair) -> dict:
+    return query_json(pair.b, keys.service_queryable("robustloc", "state"))["counters"]
+
+
+def test_a_stock_1_hz_stream_is_raised_to_the_configured_rate_over_zenoh(tmp_path):
+    pair, sim, config = _live(tmp_path, (("SR0_POSITION", 1), ("SR0_EXTRA1", 1)), 4.0)
+    try:
+        with sim, MavlinkLink(pair.b, 1, side="gcs", source_system=255, source_component=190) as gcs:
+            assert _interval(gcs, POS) == 1_000_000 and _interval(gcs, ATT) == 1_000_000
+            with Service(config, session=pair.a):
+                assert wait_until(lambda: _counters(pair).get("vehicle.message_interval_accepted", 0) >= 2, 60,
+                                  0.2), _counters(pair)
+                counters = _counters(pair)
+            assert _interval(gcs, POS) == 250_000 and _interval(gcs, ATT) == 250_000
+            # and the positions come at it (the SITL's clock: time_boot_ms)
+            times = []
+            while len(times) < 6:
+                m = gcs.recv_match("LOCAL_POSITION_NED", timeout=5)
+                assert m is not None
+                times.append(m.time_boot_ms)
+            gaps = sorted(b - a for a, b in zip(times, times[1:]))
+            assert 200 <= gaps[len(gaps) // 2] <= 300, times
+    finally:
+        pair.b.close()
+        pair.a.close()
+    assert counters["command.set_message_interval"] == 2
+    assert "vehicle.message_interval_denied" not in counters and "command.request_data_stream" not in counters
+
+
+def test_a_stream_faster_than_asked_is_left_as_it_is(tmp_path):
+    pair, sim, config = _live(tmp_path, (("SR0_POSITION", 10), ("SR0_EXTRA1", 10)), 4.0)
+    try:
+        with sim, MavlinkLink(pair.b, 1, side="gcs", source_system=255, source_component=190) as gcs:
+            with Service(config, session=pair.a):
+                assert wait_until(lambda: _counters(pair).get("vehicle.telemetry_rate_met", 0) >= 2, 60, 0.2), \
+                    _counters(pair)
+                counters = _counters(pair)
+            assert _interval(gcs, POS) == 100_000 and _interval(gcs, ATT) == 100_000
+    finally:
+        pair.b.close()
+        pair.a.close()
+    assert "command.set_message_interval" not in counters
+
+
+class SlowRover(Rovers):
+    """One vehicle whose position and ATTITUDE come at 1 Hz, on a clock the test moves."""
+
+    def second(self) -> None:
+        self.t_ms[1] += 1000
+        self.now += 1.0
+        self.heartbeat(1)
+        self.position(1)
+        self.msg(1, self.mav[1].attitude_encode(self.t_ms[1], 0, 0, 0.5, 0, 0, 0))
+        self.core.tick(self.now)
+
+    def asked(self) -> list:
+        return [m for _, m in self.out.sent if m.get_type() == "COMMAND_LONG"
+                and m.command == M.MAV_CMD_SET_MESSAGE_INTERVAL]
+
+    def ack(self, result: int) -> None:
+        self.msg(1, self.mav[1].command_ack_encode(M.MAV_CMD_SET_MESSAGE_INTERVAL, result, 0, 0,
+                                                   self.config.system_id, self.config.component_id))
+
+    def refusals(self) -> list[str]:
+        """The reasons kept for diagnostics' last_rejections."""
+        return [r.reason for r in self.core.rejections]
+
+
+def _slow(tmp_path, **cfg) -> SlowRover:
+    """The rig once its rate is known: RATE_SAMPLES seconds of telemetry."""
+    rig = SlowRover(tmp_path, vehicles=(1,), **cfg)
+    for _ in range(RATE_SAMPLES):
+        assert rig.asked() == []   # not before its rate is known
+        rig.second()
+    return rig
+
+
+def test_each_slow_message_is_asked_once_at_the_rate_and_an_ack_ends_it(tmp_path):
+    rig = _slow(tmp_path, telemetry_rate_hz=5.0)
+    try:
+        asked = rig.asked()
+        assert sorted((m.param1, m.param2) for m in asked) == [(ATT, 200_000), (POS, 200_000)]
+        assert all(m.target_system == 1 and m.target_component == 1 for m in asked)
+        rig.ack(M.MAV_RESULT_ACCEPTED)
+        rig.ack(M.MAV_RESULT_ACCEPTED)
+        for _ in range(5):   # still 1 Hz (a station on the link set it back): not asked again
+            rig.second()
+        assert len(rig.asked()) == 2
+        assert rig.core.counters["vehicle.message_interval_accepted"] == 2
+    finally:
+        rig.journal.close()
+
+
+def test_unsupported_falls_back_to_request_data_stream_once_and_denied_is_named(tmp_path):
+    rig = _slow(tmp_path)
+    try:
+        assert len(rig.asked()) == 2
+        rig.ack(M.MAV_RESULT_UNSUPPORTED)
+        rig.ack(M.MAV_RESULT_DENIED)
+        rig.core.tick(rig.now + 1)
+        streams = [m for _, m in rig.out.sent if m.get_type() == "REQUEST_DATA_STREAM"]
+        assert [(m.req_stream_id, m.req_message_rate, m.start_stop) for m in streams] == \
+            [(M.MAV_DATA_STREAM_POSITION, 4, 1)]
+        for _ in range(5):
+            rig.second()
+        assert len(rig.asked()) == 2 and len([m for _, m in rig.out.sent if m.get_type() == "REQUEST_DATA_STREAM"]) == 1
+        c = rig.core.counters
+        assert c["vehicle.message_interval_unsupported"] == 1 and c["vehicle.message_interval_denied"] == 1
+        reasons = rig.refusals()
+        assert any("LOCAL_POSITION_NED" in r and "UNSUPPORTED" in r and "REQUEST_DATA_STREAM" in r for r in reasons), \
+            reasons
+        assert any("ATTITUDE" in r and "DENIED" in r for r in reasons), reasons
+    finally:
+        rig.journal.close()
+
+
+def test_an_unanswered_request_goes_a_few_times_then_no_more(tmp_path):
+    rig = _slow(tmp_path)
+    try:
+        for _ in range(3 * RATE_REQUESTS):
+            rig.second()
+        assert len(rig.asked()) == 2 * RATE_REQUESTS
+        assert rig.core.counters["vehicle.message_interval_unanswered"] == 1
+        assert any("did not answer SET_MESSAGE_INTERVAL" in r for r in rig.refusals())
+    finally:
+        rig.journal.close()
+
+
+def test_zero_asks_for_nothing(tmp_path):
+    rig = _slow(tmp_path, telemetry_rate_hz=0.0)
+    try:
+        for _ in range(5):
+            rig.second()
+        assert rig.asked() == [] and "command.set_message_interval" not in rig.core.counters
+        assert rig.core.vehicles[1].sent_every(POS) == pytest.approx(1.0)
+    finally:
+        rig.journal.close()
+
+
+@pytest.mark.parametrize("value", [0.5, 51, -1, "nan"])
+def test_a_telemetry_rate_out_of_range_is_one_line_and_writes_nothing(tmp_path, capsys, value):
+    (tmp_path / "service.toml").write_text(f"[service]\ntelemetry_rate_hz = {value}\n")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    code = main(["serve", "--config", str(tmp_path / "service.toml"), "--journal", str(tmp_path / "j.db")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "telemetry_rate_hz must be 0 (ask for none) or in [1, 50] Hz" in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    for ok in (0.0, 1.0, 50.0):
+        assert ServiceConfig(telemetry_rate_hz=ok).telemetry_rate_hz == ok
+    with pytest.raises(ConfigError, match="telemetry_rate_hz"):
+        ServiceConfig(telemetry_rate_hz=0.9)
+
+
+@pytest.mark.parametrize("asked, interval", [(-1, 0), (-5, 1000), (500, 1000), (250_700, 250_000),
+                                             (1e9, 60_000_000), (0, 1_000_000)])
+def test_the_sitl_takes_an_interval_as_ardupilot_does(asked, interval):
+    """GCS_MAVLINK::set_message_interval: -1 off, 0 the SRn_ default (here SR0_POSITION 1 Hz),
+    another value below 1 ms 1 ms, above 60 s 60 s, else whole ms; all ACCEPTED."""
+    from robustloc.sim.params import ParamTable, default_params
+    from robustloc.sim.telemetry import Streams
+    table = ParamTable(default_params(PAPER, 1))
+    table.set("SR0_POSITION", 1)
+    streams = Streams(table)
+    assert streams.set_interval(POS, asked) == M.MAV_RESULT_ACCEPTED
+    assert streams.intervals["LOCAL_POSITION_NED"] == interval
+    assert streams.set_interval(M.MAVLINK_MSG_ID_STATUSTEXT, 100_000) == M.MAV_RESULT_FAILED
