@@ -514,6 +514,28 @@ def _gap_refusals(core) -> int:
     return core.counters.get("bearing.in_telemetry_gap", 0)
 
 
+def _heading_0_core(config, journal, mav):
+    """A ServiceCore at wall time 10 s whose vehicle 1 has told its heading (0)."""
+    core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+    core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+    return core
+
+
+def _position_at(core, mav, t: float, at: tuple[float, float]) -> None:
+    """Vehicle 1's LOCAL_POSITION_NED at ``at`` (north, east), stamped ``t`` s of its boot clock."""
+    core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), at[0], at[1], 0, 1.0,
+                                                                      0, 0)), 10.0)
+
+
+def _bearing_from(core, t: float, at: tuple[float, float], source: tuple[float, float], sigma: float,
+                  seq: int) -> None:
+    """Vehicle 1's world-frame bearing of ``source`` from ``at``, stamped ``t``, flushed."""
+    az = math.atan2(source[1] - at[1], source[0] - at[0])
+    core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=az, frame="world", sigma=sigma,
+                                           seq=seq).to_bytes(), 10.0)
+    core.flush(10.0)
+
+
 def test_a_bearing_between_two_samples_of_the_vehicles_own_cadence_is_held_to_the_same_bound(tmp_path):
     """LOCAL_POSITION_NED at 1 Hz (a stock Rover's ``SRn_POSITION``), none lost, the rover
     driving north at 1 m/s; step 2 m (a 0.2 m arrival tolerance), the default
@@ -536,18 +558,13 @@ def test_a_bearing_between_two_samples_of_the_vehicles_own_cadence_is_held_to_th
     mav = _mav(1)
 
     def position(core, t: float) -> None:
-        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), t - 1.0, 0.0,
-                                                                          0, 1.0, 0, 0)), 10.0)
+        _position_at(core, mav, t, (t - 1.0, 0.0))
 
     def bearing(core, t: float, seq: int) -> None:
-        az = math.atan2(source[1], source[0] - (t - 1.0))
-        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=az, frame="world", sigma=0.01,
-                                               seq=seq).to_bytes(), 10.0)
-        core.flush(10.0)
+        _bearing_from(core, t, (t - 1.0, 0.0), source, 0.01, seq)
 
     with Journal(config.journal) as journal:
-        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
-        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        core = _heading_0_core(config, journal, mav)
         for t in (1.0, 2.0, 3.0):
             position(core, t)
         bearing(core, 2.0, 1)
@@ -616,18 +633,13 @@ def test_a_bearing_placed_where_the_estimate_allows_the_source_says_so_not_that_
     mav = _mav(1)
 
     def position(core, t: float, x: float, y: float) -> None:
-        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(int(round(t * 1000)), x, y, 0, 1.0, 0, 0)),
-                            10.0)
+        _position_at(core, mav, t, (x, y))
 
     def bearing(core, t: float, at: tuple[float, float], seq: int) -> None:
-        az = math.atan2(source[1] - at[1], source[0] - at[0])
-        core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=az, frame="world", sigma=0.3,
-                                               seq=seq).to_bytes(), 10.0)
-        core.flush(10.0)
+        _bearing_from(core, t, at, source, 0.3, seq)
 
     with Journal(config.journal) as journal:
-        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
-        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
+        core = _heading_0_core(config, journal, mav)
         for k in range(1, 7):
             position(core, float(k), k - 1.0, 0.0)
             bearing(core, float(k), (k - 1.0, 0.0), k)
