@@ -22,6 +22,29 @@ def test_fig1b_refuses_a_run_without_its_checkpoints(args):
     assert lines[-1].startswith("fig1b.py: error: --steps must be at least 80") and "Traceback" not in p.stderr
 
 
+#: prints each script's exit code and ``--help`` output, every script run as ``python SCRIPT --help``
+#: runs it (``__main__``, its folder first on sys.path) but in one interpreter: one import of
+#: GTSAM, numpy and pymavlink for all of them, not one each
+HELP_EACH = """
+import contextlib, io, json, runpy, sys
+scripts = sys.argv[1:]
+out = {}
+for script in scripts:
+    sys.argv = [script, "--help"]
+    sys.path.insert(0, script.rsplit("/", 1)[0])
+    text = io.StringIO()
+    code = 0
+    with contextlib.redirect_stdout(text):
+        try:
+            runpy.run_path(script, run_name="__main__")
+        except SystemExit as exc:
+            code = exc.code
+    sys.path.pop(0)
+    out[script] = [code, text.getvalue()]
+print(json.dumps(out))
+"""
+
+
 def test_make_bench_runs_every_benchmark_that_needs_no_input():
     # `make bench` runs each listed script with its defaults: none may require an argument
     root = BENCHMARKS.parent
@@ -30,9 +53,16 @@ def test_make_bench_runs_every_benchmark_that_needs_no_input():
     listed = set(loop.split(" in ", 1)[1].split(";", 1)[0].split())
     every = {f"benchmarks/{p.name}" for p in BENCHMARKS.glob("*.py")}
     assert listed == every - {"benchmarks/no_guard.py"}
-    for script in sorted(listed):
-        usage = subprocess.run([sys.executable, str(root / script), "--help"], capture_output=True, text=True,
-                               timeout=120).stdout
+    scripts = [str(root / script) for script in sorted(listed)]
+    run = subprocess.run([sys.executable, "-c", HELP_EACH, *scripts], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    usages = json.loads(run.stdout)
+    assert sorted(usages) == scripts
+    # the same text as the script's own process prints
+    alone = subprocess.run([sys.executable, scripts[0], "--help"], capture_output=True, text=True, timeout=120)
+    assert alone.returncode == 0 and usages[scripts[0]] == [0, alone.stdout]
+    for script, (code, usage) in usages.items():
+        assert code == 0, f"{script} --help exited {code}"
         head = usage.split("\n\n", 1)[0].replace("\n", " ")
         words = [w for w in head.split()[2:] if not w.startswith("[") and not w.endswith("]")
                  and not w.isupper() and not w.startswith("{")]
