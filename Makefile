@@ -29,10 +29,11 @@ demo: $(STAMP)
 	$(VENV)/bin/robustloc demo --out out/demo
 
 # the suite on JOBS pytest-xdist workers, each test file on one worker (its fixtures and order
-# kept); most tests wait on real sockets and clocks, so two workers halve it even on two cores
+# kept); most tests wait on real sockets and clocks, so two workers halve it even on two cores.
+# The files go out in tests/conftest.py's order (the long few-test files first), not xdist's own
 JOBS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q -x -n $(JOBS) --dist loadfile --durations=15
+	$(PY) -m pytest -q -x -n $(JOBS) --dist loadfile --no-loadscope-reorder --durations=15
 
 # the fault tests under CPU load: HOGS busy processes beside them, RUNS times in a row
 HOGS ?= 2

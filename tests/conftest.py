@@ -8,6 +8,8 @@
   (``.a`` listens, ``.b`` connects, ``.endpoint`` is the locator).
 - ``zenoh_session`` fixture: one in-process session with no endpoints.
 - ``--nightly`` (or ``ROBUSTLOC_NIGHTLY=1``): longer fuzz and soak runs; ``nightly`` fixture.
+- the order files are handed to pytest-xdist's workers (``--dist loadfile`` with
+  ``--no-loadscope-reorder``, as ``make test`` runs): FIRST, then most tests first.
 - ``tmpfs(path, size)``: a real tmpfs mounted at ``path`` (a small or full disk); skips where
   mounts cannot be made. ``read_only_folder`` fixture: a folder to fill, then ``freeze()``
   to make it really read-only (a tmpfs remounted ro as root, ``chmod 0555`` otherwise).
@@ -218,6 +220,29 @@ def zenoh_session() -> Iterator[zenoh.Session]:
         yield session
     finally:
         session.close()
+
+
+#: files of a few long tests, longest first (their slowest tests 14-39 s each in `make test`
+#: on two cores, 2026-12-17). pytest-xdist's loadfile hands out the files with the most tests
+#: first, so these came last, and one worker ran the last of them while the other had no
+#: file left. They go first; the rest follow in xdist's order, most tests first, and the
+#: files of one or two short tests fill the end.
+FIRST = ("test_faults_link.py", "test_fuzz_service.py", "test_memory.py", "test_backlog.py", "test_soak.py",
+         "test_multihost.py", "test_faults_kill.py")
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Each file's tests kept together and in their order, the files in FIRST's order, then
+    by their number of tests, most first (the order every worker collects alike)."""
+    counts: dict[str, int] = {}
+    for item in items:
+        counts[item.path.name] = counts.get(item.path.name, 0) + 1
+
+    def rank(item: pytest.Item) -> tuple[int, int]:
+        name = item.path.name
+        return (FIRST.index(name), 0) if name in FIRST else (len(FIRST), -counts[name])
+
+    items.sort(key=rank)   # stable: within a file, and between files of one count, as collected
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
