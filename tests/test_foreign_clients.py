@@ -158,9 +158,13 @@ def test_a_vehicle_that_keeps_refusing_to_arm_makes_health_degraded_and_says_why
                 assert wait_until(lambda: query_json(pair.b, health_key)["vehicles_not_ready"] == [1], 10)
                 health = query_json(pair.b, health_key)
                 assert health["status"] == "degraded" and health["vehicles_lost"] == []
-                state = query_json(pair.b, keys.service_queryable("robustloc", "state"))
-                vehicle = state["vehicles"]["1"]
-                assert vehicle["status_text"] == "PreArm: Throttle below failsafe"
+                # GUIDED commands refused while it boots count toward NOT_READY_COMMANDS too: on a
+                # loaded machine it is listed before its first arm refusal (and STATUSTEXT) is back
+                state_key = keys.service_queryable("robustloc", "state")
+                said = "PreArm: Throttle below failsafe"
+                assert wait_until(lambda: query_json(pair.b, state_key)["vehicles"]["1"]["status_text"] == said, 10)
+                vehicle = query_json(pair.b, state_key)["vehicles"]["1"]
+                assert vehicle["status_text"] == said
                 assert vehicle["configure_commands"] >= 5 and vehicle["link"] == "configuring"
                 rover.allow_arm = True   # the operator fixed the throttle: the next retry arms it
                 assert wait_until(lambda: query_json(pair.b, health_key)["status"] == "ok", 10)
