@@ -30,10 +30,14 @@ demo: $(STAMP)
 
 # the suite on JOBS pytest-xdist workers, each test file on one worker (its fixtures and order
 # kept); most tests wait on real sockets and clocks, so two workers halve it even on two cores.
-# The files go out in tests/conftest.py's order (the long few-test files first), not xdist's own
+# The files go out in tests/conftest.py's order (the long few-test files first), not xdist's own.
+# Bytecode is cached (__pycache__/, ignored by git) even where the environment says not to
+# (PYTHONDONTWRITEBYTECODE=1): without it each worker rewrote and compiled every test module
+# again (about 10 s of CPU a worker, 2.5 s from the cache) and each process a test spawns
+# compiled the package again.
 JOBS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q -x -n $(JOBS) --dist loadfile --no-loadscope-reorder --durations=15
+	PYTHONDONTWRITEBYTECODE= $(PY) -m pytest -q -x -n $(JOBS) --dist loadfile --no-loadscope-reorder --durations=15
 
 # the fault tests under CPU load: HOGS busy processes beside them, RUNS times in a row
 HOGS ?= 2
@@ -43,7 +47,7 @@ stress: $(STAMP)
 	@pids=""; for i in $$(seq $(HOGS)); do (while :; do :; done) & pids="$$pids $$!"; done; \
 	trap 'kill $$pids 2>/dev/null' EXIT; \
 	for r in $$(seq $(RUNS)); do echo "stress run $$r/$(RUNS), $(HOGS) CPU hogs"; \
-	  $(PY) -m pytest -q -x -p no:cacheprovider $(FAULT_TESTS) || exit 1; done
+	  PYTHONDONTWRITEBYTECODE= $(PY) -m pytest -q -x -p no:cacheprovider $(FAULT_TESTS) || exit 1; done
 
 # every benchmark with its defaults; no_guard.py is a report over two compare folders (docs/policy.md)
 BENCHMARKS := $(filter-out benchmarks/no_guard.py,$(sort $(wildcard benchmarks/*.py)))
