@@ -78,6 +78,10 @@ class WsClient:
         self.refused: list[int] = []           # channel ids whose subscribe the server refused (then sent again)
         self._gone: set[int] = set()           # channel ids unadvertised
         self._decoders: dict[int, object] = {}
+        # each channel's DescriptorPool kept alive as long as its message class: upb has crashed
+        # with temporary pools (reported upstream), and this client segfaulted once in
+        # MessageToDict of a nested message, in a full run under load
+        self._pools: list[object] = []
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -89,6 +93,7 @@ class WsClient:
             pool = descriptor_pool.DescriptorPool()
             for f in fds.file:
                 pool.Add(f)
+            self._pools.append(pool)
             cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(ch["schemaName"]))
 
             def decode(data: bytes) -> dict:
