@@ -1,6 +1,6 @@
 """Service configuration: one frozen dataclass, a TOML file, CLI overrides.
 
-Every key has a default; the README lists them all. A TOML file (read with
+Every key has a default; docs/configuration.md lists them all. A TOML file (read with
 ``tomllib``) may set any key under ``[service]`` and the Zenoh keys under ``[zenoh]``::
 
     [service]
@@ -87,7 +87,7 @@ NOT_SETTINGS = ("warnings", "mission_model")
 
 @dataclass(frozen=True)
 class ServiceConfig:
-    """All settings of ``robustloc serve`` (units in the names' docs; see README table)."""
+    """All settings of ``robustloc serve`` (units in the names' docs; docs/configuration.md's table)."""
 
     prefix: str = "robustloc"               # Zenoh key prefix
     vehicles: tuple[int, ...] = (1,)        # MAVLink system ids of the vehicles to drive
