@@ -12,6 +12,7 @@ import socket
 import subprocess
 import sys
 import time
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -62,6 +63,26 @@ def test_sample_config_is_print_config_of_the_defaults_and_loads_back(capsys, tm
     conf.write_text("[service]\nplan_candidates = 10\n")
     assert main(["serve", "--config", str(conf), "--print-config", "--foxglove", "0"]) == 0
     assert "\nplan_candidates = 10\n" in capsys.readouterr().out
+
+
+def test_configuration_md_lists_every_setting_with_its_default():
+    """docs/configuration.md's table of service.toml keys is the one a user reads: each setting
+    is a row, under its TOML name, with the default --print-config writes."""
+    printed = tomllib.loads(SAMPLE.read_text())
+    text = (ROOT / "docs" / "configuration.md").read_text()
+    table = text[text.index("| key | default | meaning |"):].split("\n\n", 1)[0]
+    rows = {}
+    for line in table.splitlines()[2:]:
+        names, defaults = (cell.strip() for cell in line.split(" | ")[:2])
+        section = "zenoh." if names.startswith("| `[zenoh] ") else ""
+        names = names.removeprefix("| ").replace("[zenoh] ", "").split(" / ")
+        defaults = defaults.split(" / ")   # one for all the row's names, or one each
+        for i, name in enumerate(names):
+            default = defaults[min(i, len(defaults) - 1)].strip("`")
+            rows[section + name.strip("`")] = tomllib.loads(f"v = {default}")["v"]
+    expected = {**printed["service"], **{f"zenoh.{k}": v for k, v in printed["zenoh"].items()}}
+    assert len(expected) == len(setting_names())
+    assert rows == expected
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
