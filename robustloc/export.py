@@ -78,7 +78,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"{args.out}: no source file, the source was never observable")
     else:
         write_mcap(args.out, events, timed)
-    print(f"{args.out}: {len(timed)} estimates from {len(events)} journal events")
+    if args.format == "tum":   # nothing is written at args.out itself: its files are named above
+        print(f"{len(timed)} estimates from {len(events)} journal events, in {len(written)} TUM files")
+    else:
+        print(f"{args.out}: {len(timed)} estimates from {len(events)} journal events")
     return 0
 
 

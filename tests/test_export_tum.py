@@ -35,7 +35,11 @@ def test_export_tum_writes_each_vehicle_and_the_source(tmp_path, capsys):
     out = tmp_path / "traj.tum"
     assert main(["export", str(tmp_path / "journal.db"), "--format", "tum", "--out", str(out)]) == 0
     paths = tum_paths(out, ("vehicle-1", "source"))
-    assert capsys.readouterr().out.splitlines()[:2] == [str(paths["vehicle-1"]), str(paths["source"])]
+    said = capsys.readouterr().out.splitlines()
+    assert said[:2] == [str(paths["vehicle-1"]), str(paths["source"])]
+    # the count names the files written, not the --out path, which is none of them
+    assert said[2].endswith("journal events, in 2 TUM files") and str(out) not in said[2], said
+    assert not out.exists()
     veh, src = read_tum(paths["vehicle-1"]), read_tum(paths["source"])
     assert veh.shape[1] == 8 and src.shape[1] == 8
     for traj in (veh, src):
