@@ -11,7 +11,7 @@ One map convention for every plan view, as a map: east (world y) to the right, n
   (a run without an estimate ranks as the worst error; where a quantile falls on such
   runs it is unobservable and the line has a gap);
 - ``paired.png``: the per-run error ratio to the baseline at each checkpoint (median with
-  its paired bootstrap 95 % CI), filled where the difference is significant;
+  its order-statistic 95 % CI), filled where the difference is significant;
 - ``difference.png``: the same for the per-run error difference, m (these two only when
   there is a baseline);
 - ``crlb.png``: the Cramér–Rao bound of the driven paths and RMSE / √tr CRLB (observable runs).
@@ -121,7 +121,7 @@ def _title(config) -> str:
 
 
 def _no_ci(config) -> str:
-    """A paired figure's note when its runs are too few for a CI (stats.bootstrap_ci), else ""."""
+    """A paired figure's note when its runs are too few for a CI (stats.median_ci), else ""."""
     return f" (none: {runs_text(config.runs)}, fewer than {MIN_CI_RUNS})" if config.runs < MIN_CI_RUNS else ""
 
 
@@ -264,7 +264,7 @@ def _paired_axes(config, summary):
 
 def paired_figure(config, summary, command=None, quantity: str = "ratio"):
     """Median per-run error ratio (``quantity="ratio"``, log axis) or difference
-    (``"difference"``, m) to the baseline with its paired bootstrap 95 % CI, by checkpoint;
+    (``"difference"``, m) to the baseline with its order-statistic 95 % CI, by checkpoint;
     filled markers where the verdict is significant."""
     if quantity == "difference":
         return _difference_figure(config, summary, command)
@@ -309,7 +309,7 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
     ax.grid(axis="x", which="both", alpha=0.3)
     if names:                   # no paired strategy: no legend (the axes say why)
         ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
-    ax.set_title(f"Per-run error ratio to {baseline}: median and 95 % paired bootstrap CI{_no_ci(config)}\n"
+    ax.set_title(f"Per-run error ratio to {baseline}: median and 95 % order-statistic CI{_no_ci(config)}\n"
                  f"filled = significant "
                  f"(CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)
@@ -346,7 +346,7 @@ def _difference_figure(config, summary, command=None):
     ax.grid(axis="x", which="both", alpha=0.3)
     if names:                   # no paired strategy: no legend (the axes say why)
         ax.legend(fontsize=8, loc="best", title="filled: significant", title_fontsize=7.5)
-    ax.set_title(f"Per-run error difference to {baseline}, m: median and 95 % paired bootstrap CI{_no_ci(config)}\n"
+    ax.set_title(f"Per-run error difference to {baseline}, m: median and 95 % order-statistic CI{_no_ci(config)}\n"
                  f"filled = significant "
                  f"(ratio CI excludes 1 and Holm-adjusted Wilcoxon p < {summary.get('alpha', 0.05)})\n{_title(config)}",
                  fontsize=9)

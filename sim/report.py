@@ -5,7 +5,8 @@ headings in rad):
 
 - :func:`summarise` -> the ``summary.json`` dict: per strategy, median / mean /
   95th-percentile error at three checkpoints (steps/3, 2 steps/3, steps: 40, 80, 120 by
-  default) with bootstrap 95 % confidence intervals, ``divergent_runs`` (final error > 0.5 x
+  default) with 95 % confidence intervals (a median's the order-statistic one,
+  :func:`robustloc.sim.stats.median_ci`; a mean's and a 95th percentile's the bootstrap), ``divergent_runs`` (final error > 0.5 x
   the initial range, i.e. 0.5 m in paper-2016, or no estimate), mean final distance to the
   source (a fleet's: each run's mean over its vehicles; its initial range is their mean), ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step with the
   known-position CRLB (runs.csv's ``crlb``) over the runs whose source is observable at the
@@ -21,14 +22,15 @@ headings in rad):
   :func:`robustloc.sim.stats.nees_test`), runtime per run, steps to reach 5 % and 2 % of the initial
   range; ``paired``: per checkpoint, the statistics of the per-run error against the
   baseline's in the same run (:func:`robustloc.sim.stats.paired_comparison`: median ratio,
-  median difference with paired bootstrap CIs, win rate with its exact CI, Wilcoxon signed-rank p, its Holm
+  median difference with their order-statistic CIs, win rate with its exact CI, Wilcoxon signed-rank p, its Holm
   adjustment over the strategies, and the verdict); and the paper's qualitative claims
   checked on those numbers (:func:`claims`), each only where the run can refute it (enough
   runs for a test at 5 % after Holm's adjustment, a path long enough to tell a circle from a
   straight line), else "not testable" with the reason;
 - :func:`markdown` -> ``summary.md``.
 
-Figures: :mod:`robustloc.sim.plots`. Bootstrap draws come from a generator seeded by the
+Figures: :mod:`robustloc.sim.plots`. Bootstrap draws (taken for every interval, the
+order-statistic ones too, so each interval's draws stay where they were) come from a generator seeded by the
 comparison's seed, so the same results give the same summary.
 """
 
@@ -45,7 +47,7 @@ from robustloc.graphs.planner import kernel_loaded
 from robustloc.graphs.records import model_floors
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
 from robustloc.sim.stats import (MIN_CI_RUNS, P95_CI_RUNS, bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
-                                 paired_comparison, steps_to_accuracy, verdict, worst_case_percentile)
+                                 median_ci, paired_comparison, steps_to_accuracy, verdict, worst_case_percentile)
 from robustloc.sim.strategies import family
 
 CHI2_2_95 = chi2_even_quantile(0.95, 2)   # 95 % quantile of chi^2 with 2 dof, 5.99
@@ -148,7 +150,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
             e_fin = e[~missing]
             key = str(cp)
             entry["median_error"][key] = _num(np.median(e_worst))
-            entry["median_error_ci"][key] = [_num(v) for v in bootstrap_ci(e_worst, np.median, rng)]
+            entry["median_error_ci"][key] = [_num(v) for v in median_ci(e_worst, rng)]
             entry["mean_error"][key] = _num(np.mean(e_fin)) if e_fin.size else None
             entry["mean_error_ci"][key] = [_num(v) for v in bootstrap_ci(e_fin, np.mean, rng)]
             entry["p95_error"][key] = _num(_p95(e_worst))
@@ -346,10 +348,10 @@ CLAIM_TESTS = {
                "does not hold when wholly outside"),
     "spiral": "95 % bootstrap CI of the mean final distance / initial range: holds when below 0.8, does not hold "
               "when at or above 0.8",
-    "error": ("paired median per-run error ratio: holds when its 95 % bootstrap CI is below 1 and the "
+    "error": ("paired median per-run error ratio: holds when its 95 % order-statistic CI is below 1 and the "
               f"Holm-adjusted Wilcoxon signed-rank p < {ALPHA:g}, does not hold when above 1 with that p"),
     "30": ("each uncertainty-aware rule's paired median per-run error ratio: a rule passes when its Holm-adjusted "
-           f"Wilcoxon p < {ALPHA:g} with the 95 % bootstrap CI at or below 0.70 and no divergent run, and is refuted "
+           f"Wilcoxon p < {ALPHA:g} with the 95 % order-statistic CI at or below 0.70 and no divergent run, and is refuted "
            "by a divergent run or a CI wholly above 0.70; the claim holds when any rule passes (Holm's adjustment is "
            "over every strategy compared), does not hold when every rule is refuted, else is not significant"),
 }
@@ -583,8 +585,8 @@ def _steps(v, steps):
 
 def _steps_ci(reach, rng) -> list | None:
     """summary.json's CI of the median steps to reach a level: null ends where not reached
-    (inf), the whole CI null with too few runs for one (stats.bootstrap_ci)."""
-    ci = bootstrap_ci(reach, np.median, rng)
+    (inf), the whole CI null with too few runs for one (stats.median_ci)."""
+    ci = median_ci(reach, rng)
     return None if np.size(reach) < MIN_CI_RUNS else [_num(v) for v in ci]
 
 
@@ -680,7 +682,7 @@ def markdown(summary: dict, command: str) -> str:
               f"{summary['machine']} (1-min load average {summary['load_average_1min_at_end']} at the end; "
               f"CPU time of the runs {summary['cpu_seconds']:.1f} s)."), "",
              (f"Errors in m (initial range {summary['initial_range']:.3g} m). Divergent = final error > "
-              f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: bootstrap 95 % CI over runs"
+              f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: 95 % CI over runs (a median's the order-statistic one, a mean's and a 95th percentile's the bootstrap)"
               + (f" (none, –, with fewer than {MIN_CI_RUNS} runs: the range of n runs covers their median with "
                  "probability 1 − 2^(1−n), below 95 %)" if summary["runs"] < MIN_CI_RUNS else "") + "."), "",
              "| strategy | " + " | ".join(f"median err @{c}" for c in cps) + f" | mean err @{last} | p95 err @{last} "
@@ -730,7 +732,7 @@ def markdown(summary: dict, command: str) -> str:
         lines += ["", f"## Paired against {baseline}", "",
                   (f"Each run gives a pair (strategy, {baseline}) under the same noise. Ratio = the per-run error "
                    f"ratio e / e({baseline}) (a run without an estimate has an infinite error); its median over "
-                   "runs with a paired bootstrap 95 % CI (runs resampled as pairs). Difference = e − e(baseline), m. "
+                   "runs with its order-statistic 95 % CI (distribution-free). Difference = e − e(baseline), m. "
                    "Win = fraction of runs with the smaller error (ties half), with the exact (Clopper–Pearson) 95 % CI "
                    "of the wins among the runs that are not ties. p = two-sided Wilcoxon signed-rank "
                    f"test of the log ratios, Holm-adjusted over the {len(paired)} strategies at each checkpoint. "
@@ -866,7 +868,7 @@ def _oracle_section(name: str, o: dict, last: str, horizon: str, runs: int, alph
               "Fisher information at the truth (D-optimality: it maximises det J, J = Σ g gᵀ/σ_m² over the true "
               "positions). Info bound = det(J)^(-1/4) of the driven path at the last step, m (the geometric "
               "mean of the CRLB's semi-axes): the quantity the oracle optimises. Ratio = the paired median of the "
-              f"per-run ratio strategy / {name}, with its bootstrap 95 % CI and verdict as above (Holm over the "
+              f"per-run ratio strategy / {name}, with its order-statistic 95 % CI and verdict as above (Holm over the "
               "strategies that are not oracles); > 1: the oracle did better. The error ratio is reported beside it, but the oracle is "
               "a bound on the information, not on an estimator's error."), "",
              f"| strategy | info bound ratio @{last} [CI] | verdict | error ratio @{last} [CI] | verdict |",
@@ -892,7 +894,7 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
              f"Command: `{command}`", "",
              (f"{runs_text(first['runs'])} x {first['steps']} steps per strategy and seed; seeds "
               f"{', '.join(map(str, seeds))} "
-              f"(one directory each, with its own summary.md). Step {last}. Brackets: the within-seed bootstrap "
+              f"(one directory each, with its own summary.md). Step {last}. Brackets: the within-seed "
               f"95 % CI; 'spread' = the largest over the smallest median across seeds. "
               + (f"Ratio: the paired median per-run error ratio to {baseline}; verdicts as in each summary.md (CI "
                  f"excludes 1 and Holm-adjusted Wilcoxon p < {first['alpha']})." if baseline else

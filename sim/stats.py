@@ -1,11 +1,15 @@
-"""Statistics of the criterion comparison: bootstrap intervals and paired tests (pure numpy).
+"""Statistics of the criterion comparison: confidence intervals and paired tests (pure numpy).
+
+- :func:`median_ci`: the order-statistic (distribution-free) 95 % CI of a median, of every
+  median the report gives; :func:`bootstrap_ci`: the percentile bootstrap, of its means and
+  95th percentiles.
 
 Every strategy of a comparison sees the same noise draws in run i (``compare_run.run_seed``),
 so two strategies are compared *paired*, run by run:
 
 - :func:`paired_comparison`: per-run error ratio ``e_s / e_b`` and difference ``e_s - e_b``
-  against a baseline b, the median of each with a paired bootstrap 95 % CI (runs are
-  resampled as pairs), the win rate (fraction of runs where s has the smaller error, ties
+  against a baseline b, the median of each with its distribution-free 95 % CI (the
+  order-statistic interval of the per-run values, :func:`median_ci`), the win rate (fraction of runs where s has the smaller error, ties
   count half) with its exact CI (:func:`win_rate_ci`), and the two-sided Wilcoxon
   signed-rank p-value of the log ratios;
 - :func:`clopper_pearson`: the exact (Clopper-Pearson) binomial interval;
@@ -93,6 +97,50 @@ def _binomial_sf(successes: int, trials: int, p: float, log_choose: np.ndarray) 
     logs = log_choose[successes:] + k * math.log(p) + (trials - k) * math.log1p(-p)
     top = float(np.max(logs))
     return float(min(1.0, math.exp(top) * np.sum(np.exp(logs - top))))
+
+
+@functools.lru_cache(maxsize=1024)
+def _median_rank(n: int, level: float = 0.95) -> int:
+    """The largest l (1-based) with P(B <= l - 1) <= (1 - level) / 2 for B ~ Binomial(n, 1/2),
+    0 when even l = 1 fails (n < 6 at 95 %): [x_(l), x_(n+1-l)] is :func:`median_ci`."""
+    tail = 0.5 * (1.0 - level)
+    log_choose = _binomial_tail_logs(n)
+    l = 0
+    while l + 1 <= (n + 1) // 2 and _binomial_sf(n - l, n, 0.5, log_choose) <= tail:   # P(B <= l) = P(B >= n - l)
+        l += 1
+    return l
+
+
+def median_ci_coverage(n: int, level: float = 0.95) -> float:
+    """The exact coverage of :func:`median_ci` on ``n`` values of a continuous distribution,
+    1 - 2 P(B <= l - 1) (nan when it gives no interval)."""
+    l = _median_rank(n, level)
+    if l == 0:
+        return math.nan
+    return 1.0 - 2.0 * _binomial_sf(n - l + 1, n, 0.5, _binomial_tail_logs(n))
+
+
+def median_ci(values, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
+              min_n: int = MIN_CI_RUNS, level: float = 0.95) -> tuple[float, float]:
+    """The distribution-free ``level`` CI of a median: the order statistics [x_(l), x_(n+1-l)]
+    (1-based) with the largest l for which P(B <= l - 1) <= (1 - level) / 2, B ~ Binomial(n, 1/2)
+    (the count of values below the median). Its coverage, 1 - 2 P(B <= l - 1), is at least
+    ``level`` for every continuous distribution (at least that for a discrete one, the ends
+    being closed); a percentile bootstrap's is not: it held a lognormal's median in 90-93 % of
+    data sets at 6-20 values (docs/science.md). An inf (no estimate) sorts last, as the worst.
+    (nan, nan) for fewer than ``min_n`` values (:data:`MIN_CI_RUNS`: below 6 even the range
+    covers under 95 %); the draws :func:`bootstrap_ci` would take are still taken, so the
+    intervals computed after it from the same ``rng`` keep theirs."""
+    x = np.sort(np.asarray(values, dtype=float).ravel())
+    if x.size == 0:
+        return (math.nan, math.nan)
+    rng.integers(0, x.size, size=(n_boot, x.size))
+    if x.size < min_n or np.isnan(x).any():
+        return (math.nan, math.nan)
+    l = _median_rank(int(x.size), level)
+    if l == 0:
+        return (math.nan, math.nan)
+    return (float(x[l - 1]), float(x[x.size - l]))
 
 
 def clopper_pearson(successes: int, trials: int, level: float = 0.95) -> tuple[float, float]:
@@ -279,7 +327,8 @@ def paired_ratio(errors, baseline) -> np.ndarray:
 def paired_comparison(errors, baseline, rng: np.random.Generator, n_boot: int = BOOTSTRAP) -> dict:
     """Paired statistics of per-run errors (m; inf = no estimate) against the baseline's.
 
-    Keys: ``n``, ``median_ratio`` and ``median_ratio_ci`` (paired bootstrap 95 %),
+    Keys: ``n``, ``median_ratio`` and ``median_ratio_ci`` (the order-statistic 95 % CI of the
+    per-run ratios, :func:`median_ci`),
     ``median_difference`` / ``median_difference_ci`` (m), ``win_rate`` / ``win_rate_ci`` (exact:
     :func:`win_rate_ci`),
     ``wilcoxon_p`` (two-sided, on the log ratios) and ``wilcoxon_method``.
@@ -302,8 +351,8 @@ def paired_comparison(errors, baseline, rng: np.random.Generator, n_boot: int = 
     # of the differences) is undefined: nan, without numpy's warning for inf - inf
     with np.errstate(invalid="ignore"):
         med_ratio, med_diff = float(np.median(ratio)), float(np.median(diff))
-        ratio_ci = bootstrap_ci(ratio, np.median, rng, n_boot)
-        diff_ci = bootstrap_ci(diff, np.median, rng, n_boot)
+        ratio_ci = median_ci(ratio, rng, n_boot)
+        diff_ci = median_ci(diff, rng, n_boot)
     return {
         "n": int(e.size),
         "median_ratio": med_ratio,
@@ -394,7 +443,7 @@ def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
     return out
 
 
-__all__ = ["BOOTSTRAP", "EXACT_MAX", "MIN_CI_RUNS", "P95_CI_RUNS", "bootstrap_ci", "chi2_even_quantile", "clopper_pearson", "chi2_even_sf", "holm",
+__all__ = ["BOOTSTRAP", "EXACT_MAX", "MIN_CI_RUNS", "P95_CI_RUNS", "bootstrap_ci", "median_ci", "median_ci_coverage", "chi2_even_quantile", "clopper_pearson", "chi2_even_sf", "holm",
            "min_runs_for_quantile_ci", "min_runs_for_significance", "nees_test", "paired_comparison", "paired_ratio", "smallest_signed_rank_p",
            "steps_to_accuracy", "verdict", "wilcoxon_signed_rank", "win_rate_ci",
            "worst_case_percentile"]

@@ -18,6 +18,8 @@ from robustloc.sim.stats import (
     clopper_pearson,
     chi2_even_sf,
     holm,
+    median_ci,
+    median_ci_coverage,
     min_runs_for_quantile_ci,
     min_runs_for_significance,
     nees_test,
@@ -78,7 +80,7 @@ def test_paired_ci_on_a_constructed_case_with_a_known_answer():
     rng = np.random.default_rng(0)
     base = rng.lognormal(-4.0, 0.5, 20)
     res = paired_comparison(0.8 * base, base, np.random.default_rng(1))
-    # every pair has ratio 0.8: the bootstrap CI of the median ratio is the point itself
+    # every pair has ratio 0.8: the CI of the median ratio (order statistics) is the point itself
     assert res["median_ratio"] == pytest.approx(0.8)
     assert res["median_ratio_ci"] == pytest.approx((0.8, 0.8))
     # 20 wins of 20: the exact interval's lower end is (0.025)^(1/20), not the point 1
@@ -90,7 +92,7 @@ def test_paired_ci_on_a_constructed_case_with_a_known_answer():
     assert verdict(res["median_ratio_ci"], res["wilcoxon_p"], 0.05) == "lower"
 
 
-def test_paired_bootstrap_ci_covers_the_true_median_ratio():
+def test_paired_median_ratio_ci_covers_the_true_median_ratio():
     # ratio = exp(N(mu, 0.3)): true median ratio exp(mu); 100 data sets of 40 pairs, the
     # 95 % CI misses in Binomial(100, ~0.05) of them (5 expected, sd 2.2)
     rng = np.random.default_rng(3)
@@ -269,3 +271,44 @@ def test_win_rate_ci_counts_a_tie_half_and_keeps_the_bootstrap_draws():
     win_rate_ci(win, a)
     bootstrap_ci(win, np.mean, b)
     assert a.integers(0, 1 << 30) == b.integers(0, 1 << 30)
+
+
+def test_median_ci_covers_the_median_at_least_95_percent_where_the_bootstrap_does_not():
+    # 2000 lognormal data sets of n values: a 95 % interval misses in Binomial(2000, <= 0.05)
+    # of them (at most 100 expected, sd 9.7), so at most 130 misses fails a correct interval
+    # with probability under 1e-3 and passes a 90 % interval (200 expected, sd 13) with
+    # probability under 1e-7. The percentile bootstrap misses more than that at n = 8
+    # (coverage 0.90-0.92 measured, docs/science.md).
+    for n in (8, 20):
+        rng = np.random.default_rng(np.random.SeedSequence([11, n]))
+        misses = {"order": 0, "bootstrap": 0}
+        for _ in range(2000):
+            x = rng.lognormal(0.0, 1.0, n)
+            lo, hi = median_ci(x, rng)
+            misses["order"] += not lo <= 1.0 <= hi
+            if n == 8:
+                lo, hi = bootstrap_ci(x, np.median, rng, n=500)
+                misses["bootstrap"] += not lo <= 1.0 <= hi
+        assert misses["order"] <= 130, (n, misses)
+        # the exact miss rate, 2 P(B <= l - 1), B ~ Binomial(n, 1/2): within 4 sd of it
+        expected = 2000 * (1.0 - median_ci_coverage(n))
+        assert abs(misses["order"] - expected) <= 4.0 * math.sqrt(expected) + 1.0, (n, misses, expected)
+        assert n != 8 or misses["bootstrap"] > 130, misses
+
+
+def test_median_ci_is_the_order_statistics_of_the_binomial_quantiles():
+    # n = 20: ranks 6 and 15 (P(B <= 5) = 0.0207 <= 0.025 < P(B <= 6) = 0.0577); n = 6: the range
+    x = np.random.default_rng(0).permutation(np.arange(1.0, 21.0))
+    assert median_ci(x, np.random.default_rng(0)) == (6.0, 15.0)
+    assert median_ci_coverage(20) == pytest.approx(1.0 - 2.0 * sum(math.comb(20, k) for k in range(6)) / 2**20)
+    assert median_ci(np.arange(6.0), np.random.default_rng(0)) == (0.0, 5.0)
+    assert median_ci_coverage(6) == pytest.approx(1.0 - 2.0 / 64)
+    assert all(math.isnan(v) for v in median_ci(np.arange(5.0), np.random.default_rng(0)))
+    # a run without an estimate (inf) sorts as the worst: the upper end, not nan
+    assert median_ci(np.array([1.0, 2.0, 3.0, 4.0, 5.0, np.inf]), np.random.default_rng(0)) == (1.0, math.inf)
+    # it takes the draws a bootstrap of the runs takes: the intervals after it do not move
+    for values in (x, np.arange(3.0)):
+        a, b = np.random.default_rng(4), np.random.default_rng(4)
+        median_ci(values, a)
+        bootstrap_ci(values, np.median, b)
+        assert a.integers(0, 1 << 30) == b.integers(0, 1 << 30)
