@@ -246,8 +246,10 @@ def zenoh_session() -> Iterator[zenoh.Session]:
 #: on two cores, 2026-12-17). pytest-xdist's loadfile hands out the files with the most tests
 #: first, so these came last, and one worker ran the last of them while the other had no
 #: file left. They go first; the rest follow in xdist's order, most tests first, and the
-#: files of one or two short tests fill the end.
-FIRST = ("test_faults_link.py", "test_fuzz_service.py", "test_memory.py", "test_backlog.py", "test_soak.py",
+#: files of one or two short tests fill the end. Not the soak (test_soak.py): it bounds the
+#: service's latency, and beside the backlog's floods and two CPU hogs its p99 went from
+#: 80 ms to 1.5 s (2026-12-17); at the end it runs beside short files, as before.
+FIRST = ("test_faults_link.py", "test_fuzz_service.py", "test_memory.py", "test_backlog.py",
          "test_multihost.py", "test_faults_kill.py")
 
 
