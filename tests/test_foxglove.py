@@ -57,6 +57,42 @@ RESUBSCRIBE_PAUSE = 0.005   # s, times the attempt: 1 s in all after 20
 CAMERA = Equirectangular360(360, 60)
 
 
+
+def _message_class(name: str, schema: bytes):
+    """The message class of a channel's advertised protobuf schema (a FileDescriptorSet),
+    from one descriptor pool for every channel: a file the pool holds already (the Foxglove
+    schemas' shared ones, ``foxglove/Pose.proto`` and the like) is taken as it is when the
+    advertised one is the same, byte for byte. A pool a channel, each with its own copy of
+    the shared files, crashed upb twice in full runs on 2026-12-17 (a segfault in
+    MessageToDict reading a nested message's DESCRIPTOR, the service's threads encoding
+    beside it), with every pool kept alive; a schema that differs from the pool's file of
+    its name gets a pool of its own."""
+    fds = descriptor_pb2.FileDescriptorSet.FromString(schema)
+    with _POOL_LOCK:
+        pool = _POOL
+        for f in fds.file:
+            try:
+                have = pool.FindFileByName(f.name)
+            except KeyError:
+                pool.Add(f)
+                continue
+            held = descriptor_pb2.FileDescriptorProto()
+            have.CopyToProto(held)
+            if held != f:   # another schema of that name: a pool of its own, kept alive
+                pool = descriptor_pool.DescriptorPool()
+                for g in fds.file:
+                    pool.Add(g)
+                _OTHER_POOLS.append(pool)
+                break
+        return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+#: the one pool of :func:`_message_class`, and the pools of schemas that differ from it
+_POOL = descriptor_pool.DescriptorPool()
+_POOL_LOCK = threading.Lock()
+_OTHER_POOLS: list[object] = []
+
+
 class WsClient:
     """A Foxglove WebSocket client: subscribes to every channel as it is advertised and
     decodes each binary message-data frame against its channel's advertised schema.
@@ -78,10 +114,6 @@ class WsClient:
         self.refused: list[int] = []           # channel ids whose subscribe the server refused (then sent again)
         self._gone: set[int] = set()           # channel ids unadvertised
         self._decoders: dict[int, object] = {}
-        # each channel's DescriptorPool kept alive as long as its message class: upb has crashed
-        # with temporary pools (reported upstream), and this client segfaulted once in
-        # MessageToDict of a nested message, in a full run under load
-        self._pools: list[object] = []
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -89,12 +121,7 @@ class WsClient:
 
     def _decoder(self, ch: dict):
         if ch["encoding"] == "protobuf":
-            fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(ch["schema"]))
-            pool = descriptor_pool.DescriptorPool()
-            for f in fds.file:
-                pool.Add(f)
-            self._pools.append(pool)
-            cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(ch["schemaName"]))
+            cls = _message_class(ch["schemaName"], base64.b64decode(ch["schema"]))
 
             def decode(data: bytes) -> dict:
                 msg = cls()
