@@ -433,7 +433,8 @@ def test_an_operators_manual_in_the_steady_heartbeat_taken_after_a_worker_stall_
             pid = svc.journal.writer_pid
             for _attempt in range(5):   # the stall must start within a second of the GUIDED heartbeat
                 settled = heartbeat(15, True)
-                assert wait_until(lambda: vs.hb_wall >= settled and svc._queue.empty(), 10)
+                if not wait_until(lambda: vs.hb_wall >= settled and svc._queue.empty(), 10):
+                    continue   # not taken, or other input still queued (a loaded machine): again
                 os.kill(pid, signal.SIGSTOP)
                 try:
                     guided = heartbeat(15, True)
