@@ -143,6 +143,7 @@ def run(seconds: float, loss: float, camera_hz: float, seed: int, folder: Path, 
         core.handle_mavlink(1, wire(mav.heartbeat_encode(10, 3, 0, 15, 4)), 0.0)
         core.handle_mavlink(1, wire(mav.attitude_encode(0, 0, 0, 0.0, 0, 0, 0)), 0.0)
         degraded = bearings = 0
+        ranged = None   # (vehicle s, bearings refused until then) when the source first had a range
         for ev in evs:
             now[0] = ev[0]
             if ev[1] == "position":
@@ -157,6 +158,8 @@ def run(seconds: float, loss: float, camera_hz: float, seed: int, folder: Path, 
                 core.tick(ev[0])
                 degraded += any(GAP_REASON in r for r in core.health(True)["reasons"])
             core.flush(ev[0])
+            if ranged is None and core.snapshot is not None and core.snapshot.known_cov is not None:
+                ranged = (ev[2] if len(ev) > 2 else ev[0], core.counters.get("rejected.bearing", 0))
         core.tick(now[0] + 1.0)
         core.flush(now[0] + 1.0, force=True)
         beliefs = [journal_pose(e) for e in journal.events(("vehicle", "odometry"))]
@@ -179,6 +182,9 @@ def run(seconds: float, loss: float, camera_hz: float, seed: int, folder: Path, 
                 "sigma_raised": len(raises),
                 "sigma_raise_median": round(float(np.median(raises)), 3) if raises else 1.0,
                 "degraded_s": degraded, **link,
+                "range_s": None if ranged is None else round(ranged[0], 3),
+                "refused_before_range": None if ranged is None else ranged[1],
+                "held_for_range": core.counters.get("bearing.held_for_range", 0),
                 "placement_m": {"median": round(float(np.median(errors)), 4),
                                 "p95": round(float(np.percentile(errors, 95)), 4),
                                 "max": round(float(errors.max()), 4)},

@@ -304,17 +304,16 @@ class BearingIntake:
         :func:`interpolation_error` of the vehicle's (given ``max_acceleration``), in the
         vehicle's own cadence as across a gap of it (samples lost, a restart), and a late one
         goes onto an existing pose, farther off by that pose's distance from there. Within
-        the arrival tolerance (where the service holds a vehicle to be at a target) or within
-        its sigma times the least range the estimate allows (:meth:`_least_range`: off by that
-        across the line of sight, its azimuth moves by its own sigma) it keeps its sigma.
-        Beyond, its azimuth may be off by up to the bound over the least range, and that is
-        the sigma it is used with (journaled: a replay uses the same), up to
-        PLACEMENT_SIGMA_MAX; without a range of the source yet, or past that, it is refused:
-        its pose is not known well enough for it to tell anything (counted:
-        ``bearing.in_telemetry_gap``, said by health, for one in a gap; ``bearing.late_off_pose``
-        for a late one; ``bearing.off_its_samples`` in the vehicle's cadence or past its newest
-        sample; a placed one in a
-        gap counts ``bearing.gap_bridged``, one with its sigma raised
+        the arrival tolerance (where the service holds a vehicle to be at a target) it keeps
+        its sigma. Beyond, once the source has a range, the placement's error is added to
+        its own in quadrature (:func:`placed_sigma`: std asin(bound / least range) / sqrt(3),
+        the least range the estimate allows: :meth:`_least_range`), and that is the sigma it
+        is used with (journaled: a replay uses the same), up to PLACEMENT_SIGMA_MAX; without a
+        range of the source yet, or past that, it is refused: its pose is not known well
+        enough for it to tell anything (counted: ``bearing.in_telemetry_gap``, said by
+        health, for one in a gap; ``bearing.late_off_pose`` for a late one;
+        ``bearing.off_its_samples`` in the vehicle's cadence or past its newest sample; a
+        placed one in a gap counts ``bearing.gap_bridged``, one with its sigma raised
         ``bearing.sigma_for_placement``)."""
         sigma = self._sigma(b)
         bound, gap = self._placement(vs, b, late)
@@ -322,11 +321,11 @@ class BearingIntake:
         least = None if at is None else self._least_range(at)
         # bridged: placed across a gap the vehicle moved across (one it stood still across is no gap to it)
         bridged = gap is not None and gap[2] > self._tolerance()
-        if bound <= self._tolerance() or (least is not None and bound <= sigma * least):
+        if bound <= self._tolerance():
             if bridged:
                 self.counters["bearing.gap_bridged"] += 1
             return sigma, None
-        placed = bound / least if least is not None and least > 0 else math.inf
+        placed = placed_sigma(sigma, bound, least)
         if placed <= PLACEMENT_SIGMA_MAX:
             self.counters["bearing.sigma_for_placement"] += 1
             if bridged:
@@ -388,6 +387,9 @@ class BearingIntake:
         elif least <= 0:   # the source may be where it was: no sigma covers an offset there
             tell = (f"more than the {self._tolerance():.3g} m its bearing tells (the estimate allows the source "
                     "where it was: 2 sigma of it reach there)")
+        elif least <= bound:   # the source may be within the placement's reach: no azimuth bounded
+            tell = (f"more than its bearing can tell at {least:.3g} m (the least range the estimate allows: the "
+                    "source may be within that of where it was)")
         else:
             tell = (f"more than its bearing can tell at {least:.3g} m (the least range the estimate allows) with "
                     f"a sigma of at most {PLACEMENT_SIGMA_MAX:.3g} rad")
@@ -449,6 +451,21 @@ class BearingIntake:
         apply_event(self.est, ("vehicle", ev))
         vs.registered = True
         vs.start_poses(t, (x, y), self.history)
+
+
+def placed_sigma(sigma: float, bound: float, least: float | None) -> float:
+    """rad: the std of a bearing of std ``sigma`` (rad) taken up to ``bound`` m from where it is
+    placed, ``least`` m (the least range the estimate allows) or more from the source: its own
+    noise and the placement's are independent, so their variances add. Off by at most
+    ``bound``, its azimuth is off by at most asin(bound / least) (the half-angle the disc of
+    radius ``bound`` subtends from the source); an error within +-e of a symmetric unimodal
+    law has a std of at most e / sqrt(3) (the uniform's), the value the mission model gives
+    every bounded error. Infinite when nothing bounds the azimuth: no range yet (None), or
+    the source may be within ``bound`` of the vehicle."""
+    if least is None or bound >= least:
+        return math.inf
+    placement = math.asin(bound / least) / math.sqrt(3.0)
+    return math.hypot(sigma, placement)
 
 
 def _reach(vs: VehicleState) -> float:

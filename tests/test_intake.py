@@ -543,8 +543,9 @@ def test_a_bearing_between_two_samples_of_the_vehicles_own_cadence_is_held_to_th
     6 x 0.5 x 0.5 / 2 = 0.75 m from the rover's. Before the source has a range a bearing there
     is refused (``bearing.off_its_samples``: no gap, health names none); one 0.05 s after a
     sample (0.14 m) and one at a sample are placed as they were. Once the source has a range
-    the one mid-way is placed with its sigma raised to 0.75 m over the least range the
-    estimate allows, journaled, and so is one held past its wait for a sample that was lost
+    the one mid-way is placed with its sigma combined in quadrature with what 0.75 m does to
+    its azimuth at the least range the estimate allows (asin(0.75 / least), the bound of a
+    uniform error: std that / sqrt(3)), journaled, and so is one held past its wait for a sample that was lost
     (onto the newest sample, as far off as the speed between the two newest and the bound
     allow); a restart on the journal rebuilds the same estimate bit for bit. Before, no bound
     was checked within the cadence nor past the newest sample: every one went in at its own
@@ -593,11 +594,12 @@ def test_a_bearing_between_two_samples_of_the_vehicles_own_cadence_is_held_to_th
         at = (t - 0.5, 0.0)
         least = math.hypot(snap.source[0] - at[0], snap.source[1] - at[1]) \
             - 2.0 * math.sqrt(np.linalg.eigvalsh(snap.known_cov)[-1])
-        assert 0.01 * least < 0.75   # beyond what the bearing tells at its own sigma
+        assert 0.01 * least < 0.75   # more than its own sigma tells: the raise is no rounding
         bearing(core, t + 0.5, seq + 1)
         row = [e.payload for e in journal.events(("bearing",))][-1]
         assert row["seq"] == seq + 1 and row["sigma_reported"] == 0.01
-        assert row["sigma"] == pytest.approx(0.75 / least, rel=1e-9)
+        # in quadrature with its own: asin(0.75 / least), a uniform's bound, has a std of that / sqrt(3)
+        assert row["sigma"] == pytest.approx(math.sqrt(0.01 ** 2 + math.asin(0.75 / least) ** 2 / 3.0), rel=1e-9)
         assert core.counters["bearing.sigma_for_placement"] == 1 and core.counters["rejected.bearing"] == 1
         # 0.5 s past the newest sample, the next one lost: held two periods, then onto the newest
         # sample, which the rover (1 m/s between the two newest) may be 1 x 0.5 + 6 x 0.5 x 1.5 / 2 from
@@ -611,11 +613,72 @@ def test_a_bearing_between_two_samples_of_the_vehicles_own_cadence_is_held_to_th
         core.flush(12.5)
         row = [e.payload for e in journal.events(("bearing",))][-1]
         assert row["seq"] == seq + 2 and row["placement"] == pytest.approx(0.5 + 2.25, rel=1e-9), row
-        assert row["sigma"] == pytest.approx(2.75 / least, rel=1e-9), row
+        assert row["sigma"] == pytest.approx(math.sqrt(0.01 ** 2 + math.asin(2.75 / least) ** 2 / 3.0), rel=1e-9), row
         live = _state(core.est)
     with Journal(config.journal) as journal:
         restored = ServiceCore(config, journal, Outputs(), clock=lambda: 20.0)
         _assert_same(_state(restored.est), live)
+
+
+def test_a_placed_bearings_sigma_adds_its_placements_variance_to_its_own():
+    """sigma^2 = sigma0^2 + asin(bound / least)^2 / 3: independent errors, the placement's
+    uniform within the azimuth a disc of radius ``bound`` subtends at ``least`` m; nothing
+    bounds it without a range, nor when the source may be within the bound."""
+    from robustloc.service.intake import placed_sigma
+
+    assert placed_sigma(0.02, 0.0, 10.0) == 0.02
+    for sigma, bound, least in ((0.01, 0.75, 14.0), (0.3, 0.75, 14.0), (0.01, 5.0, 6.0)):
+        got = placed_sigma(sigma, bound, least)
+        assert got ** 2 - sigma ** 2 == pytest.approx(math.asin(bound / least) ** 2 / 3.0, rel=1e-9)
+        assert got > max(sigma, 0.0) and got < sigma + bound / least   # not a max, not a sum
+    # a bound small against its own sigma hardly moves it (the rule before kept it exactly);
+    # one large against it is no longer the bound over the range, which took a worst case for a std
+    assert placed_sigma(0.0175, 0.05, 15.0) == pytest.approx(0.0175, rel=1e-2)
+    assert placed_sigma(0.0175, 1.0, 15.0) == pytest.approx(math.asin(1.0 / 15.0) / math.sqrt(3.0), rel=0.1)
+    assert placed_sigma(0.01, 1.0, None) == math.inf and placed_sigma(0.01, 2.0, 2.0) == math.inf
+    assert placed_sigma(0.01, 1.0, -0.5) == math.inf
+
+
+def test_a_journal_of_sigmas_another_rule_raised_restores_the_estimate_it_made(tmp_path, monkeypatch):
+    """The journal carries the sigma each bearing was used with: a journal written when a
+    raised sigma replaced the bearing's own (bound / least range) restores, under the rule
+    that adds them in quadrature, the estimate it made bit for bit, and those sigmas are
+    not the ones the rule now gives."""
+    from test_restart_restore import _assert_same, _state
+
+    from robustloc.service import intake
+
+    source = (10.0, 10.0)
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    mav = _mav(1)
+    with monkeypatch.context() as m:
+        m.setattr(intake, "placed_sigma",
+                  lambda sigma, bound, least: math.inf if least is None or least <= 0 else max(sigma, bound / least))
+        with Journal(config.journal) as journal:
+            core = _heading_0_core(config, journal, mav)
+            for k in range(1, 16):   # 1 Hz, driving north at 1 m/s: a bearing at each sample, one mid-way
+                t = float(k)
+                _position_at(core, mav, t, (t - 1.0, 0.0))
+                _bearing_from(core, t, (t - 1.0, 0.0), source, 0.01, 2 * k)
+                if k > 1:
+                    _bearing_from(core, t - 0.5, (t - 1.5, 0.0), source, 0.01, 2 * k + 1)
+            raised = [e.payload for e in journal.events(("bearing",)) if "placement" in e.payload]
+            assert raised and all(p["sigma"] > p["sigma_reported"] for p in raised)
+            live = _state(core.est)
+    for p in raised:   # what the rule now would give them is another sigma
+        assert placed_sigma_now(p) != p["sigma"]
+    with Journal(config.journal) as journal:
+        restored = ServiceCore(config, journal, Outputs(), clock=lambda: 20.0)
+        _assert_same(_state(restored.est), live)
+
+
+def placed_sigma_now(p: dict) -> float:
+    """The sigma the rule now gives a journaled bearing row raised as ``bound / least``."""
+    from robustloc.service.intake import placed_sigma
+
+    least = p["placement"] / p["sigma"]
+    return placed_sigma(p["sigma_reported"], p["placement"], least)
 
 
 def test_a_bearing_placed_where_the_estimate_allows_the_source_says_so_not_that_it_has_no_range(tmp_path):

@@ -116,7 +116,9 @@ def test_bearings_between_the_journals_newest_pose_and_the_first_live_sample_are
         bounds = {5.3: 0.5 * 0.3 * 2.7, 6.0: 0.5 * 1.0 * 2.0}   # a t0 t1 / 2
         for p in placed:
             if p["time"] in bounds:
-                assert p["sigma"] == pytest.approx(bounds[p["time"]] / least(p["time"]), rel=1e-9), p
+                # its own sigma and its placement's (a uniform within asin(bound / least)) in quadrature
+                placement = math.asin(bounds[p["time"]] / least(p["time"])) / math.sqrt(3.0)
+                assert p["sigma"] == pytest.approx(math.hypot(0.01, placement), rel=1e-9), p
                 assert p["placement"] == pytest.approx(bounds[p["time"]], rel=1e-9) and p["sigma"] > 0.01, p
             else:
                 assert p["sigma"] == 0.01 and "placement" not in p, p
