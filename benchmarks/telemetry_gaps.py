@@ -1,7 +1,7 @@
 """A camera measuring while its rover drives, behind a radio link that loses telemetry.
 
     python benchmarks/telemetry_gaps.py [--seconds 300] [--loss 0.05 0.10] [--camera-hz 5 10] [--seed 0]
-        [--telemetry-hz 4] [--seeds 1] [--max-acceleration A]
+        [--telemetry-hz 4] [--seeds 1] [--max-acceleration A] [--what-if replace|bound-as-std|true-range]
 
 The service's core runs in this process on a real SQLite journal (a temp folder), fed
 through pymavlink's codec in the order the frames would arrive. The rover drives legs of
@@ -13,6 +13,11 @@ of its own clock with 3 mm of EKF jitter, each sample lost with probability
 of the source (15, 10) m at ``--camera-hz`` (1° of noise, its sigma said), arriving 30 ms
 after its time. The mission is idle (nothing commanded: the rover drives on its own).
 The service runs with ``--max-acceleration`` (m/s²; the configuration's default if not given).
+``--what-if`` runs the intake against a counterfactual, for comparison: ``replace`` the rule
+before (a placed bearing's sigma replaced by bound / least range, not combined with its own),
+``bound-as-std`` the azimuth's bound asin(bound / least range) taken for a std, in quadrature,
+``true-range`` the true range as the least range until the estimate has one (what holding a
+bearing until a range exists could give at most: it would be placed no sooner nor better).
 
 Per run (each loss x camera rate): bearings taken, refused for a time in a gap of the
 telemetry (``bearing.in_telemetry_gap``), other refusals, seconds health said the gap
@@ -20,7 +25,8 @@ refusals (checked once a second), samples lost, the longest run of samples lost 
 row, and the placement error of the accepted bearings: the distance from the pose each
 went onto (its journaled belief) to where the rover truly was at its time (m: median,
 95th percentile, largest); bearings whose sigma was raised for where they were placed
-(``bearing.sigma_for_placement``) and the median raise; the final estimate's error (m) and
+(``bearing.sigma_for_placement``) and the median raise; when the source first had a range (s
+of the rover's clock) and how many bearings were refused until then; the final estimate's error (m) and
 NEES (its error over its own covariance, chi^2(2) for a consistent estimate: 2 on average).
 With ``--seeds n`` each configuration runs n times (seeds ``--seed`` on) and the line gives
 the sums of the counts, the medians of the errors and the mean NEES. Last, one JSON line
@@ -39,6 +45,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from robustloc.bridges.messages import Bearing
+from robustloc.service import intake
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.journal import Journal
@@ -184,12 +191,28 @@ def run(seconds: float, loss: float, camera_hz: float, seed: int, folder: Path, 
                 "degraded_s": degraded, **link,
                 "range_s": None if ranged is None else round(ranged[0], 3),
                 "refused_before_range": None if ranged is None else ranged[1],
-                "held_for_range": core.counters.get("bearing.held_for_range", 0),
                 "placement_m": {"median": round(float(np.median(errors)), 4),
                                 "p95": round(float(np.percentile(errors, 95)), 4),
                                 "max": round(float(errors.max()), 4)},
                 "source_error_m": None if miss is None else round(float(np.linalg.norm(miss)), 4),
                 "nees": None if miss is None else round(float(miss @ np.linalg.solve(cov, miss)), 3)}
+
+
+def what_if(name: str | None) -> None:
+    """Patch the intake in this process for ``--what-if`` (module docstring)."""
+    if name == "replace":
+        intake.placed_sigma = lambda sigma, bound, least: (math.inf if least is None or least <= 0
+                                                           else max(sigma, bound / least))
+    elif name == "true-range":
+        estimated = intake.BearingIntake._least_range
+
+        def least_range(self, at):
+            least = estimated(self, at)
+            return math.hypot(SOURCE[0] - at[0], SOURCE[1] - at[1]) if least is None else least
+        intake.BearingIntake._least_range = least_range
+    elif name == "bound-as-std":
+        intake.placed_sigma = lambda sigma, bound, least: (math.inf if least is None or bound >= least
+                                                           else math.hypot(sigma, math.asin(bound / least)))
 
 
 def journal_pose(e) -> tuple[float, float]:
@@ -209,7 +232,9 @@ def main() -> None:
     ap.add_argument("--telemetry-hz", type=float, nargs="+", default=[4.0])
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--max-acceleration", type=float, default=None)
+    ap.add_argument("--what-if", choices=("replace", "bound-as-std", "true-range"), default=None)
     args = ap.parse_args()
+    what_if(args.what_if)
     runs = []
     with tempfile.TemporaryDirectory() as folder:
         for telemetry_hz in args.telemetry_hz:
@@ -239,7 +264,9 @@ def summary(rs: list[dict]) -> str:
             f"{total('bearings')} bearings refused in a gap ({total('other_refused')} otherwise), "
             f"{total('sigma_raised')} with their sigma raised (median x{median(lambda x: x['sigma_raise_median'])}), "
             f"health degraded {total('degraded_s')} s of {total('seconds'):g}; {total('lost')} samples lost, at most "
-            f"{max(x['longest_loss_run'] for x in rs)} in a row; placement error median "
+            f"{max(x['longest_loss_run'] for x in rs)} in a row; a range of the source at median "
+            f"{median(lambda x: x['range_s'])} s, {sum(x['refused_before_range'] or 0 for x in rs)} refused before it; "
+            f"placement error median "
             f"{median(lambda x: x['placement_m']['median'])} m, 95 % {median(lambda x: x['placement_m']['p95'])} m, "
             f"max {max(x['placement_m']['max'] for x in rs)} m; final error median "
             f"{median(lambda x: x['source_error_m'])} m, mean NEES "
