@@ -12,9 +12,9 @@ newest sample (a possible reboot) wait as ``suspect`` until that resolves. Where
 is placed (interpolated between two samples, in the vehicle's cadence or across a gap of
 its telemetry: samples lost on the way, the service's restart; an existing pose, for a
 late one) is off from where it was taken by at most a bound the vehicle's
-``max_acceleration`` gives: within what the bearing tells it keeps its sigma, beyond that
-its sigma is raised to cover it once the source has a range, else it is refused: its pose
-is not known. Accepted bearings are *staged*: journaled and applied by the next
+``max_acceleration`` gives: within the arrival tolerance it keeps its sigma, beyond that
+the placement's error is added to it in quadrature once the source has a range, else it is
+refused: its pose is not known. Accepted bearings are *staged*: journaled and applied by the next
 :meth:`ServiceCore.flush`.
 """
 
@@ -25,6 +25,7 @@ import math
 
 from robustloc.bridges.messages import Bearing, MessageError
 from robustloc.graphs.criteria import covariance_criteria
+from robustloc.graphs.models import uniform_std
 from robustloc.graphs.records import BEARING_STD_MAX
 from robustloc.service.recovery import apply_event
 from robustloc.service.vehicles import Link, Mission, Phase, VehicleState, bearing_key, interpolation_error
@@ -459,13 +460,12 @@ def placed_sigma(sigma: float, bound: float, least: float | None) -> float:
     noise and the placement's are independent, so their variances add. Off by at most
     ``bound``, its azimuth is off by at most asin(bound / least) (the half-angle the disc of
     radius ``bound`` subtends from the source); an error within +-e of a symmetric unimodal
-    law has a std of at most e / sqrt(3) (the uniform's), the value the mission model gives
-    every bounded error. Infinite when nothing bounds the azimuth: no range yet (None), or
-    the source may be within ``bound`` of the vehicle."""
+    law has a std of at most e / sqrt(3) (the uniform's: :func:`uniform_std`, the value the
+    mission model gives every bounded error). Infinite when nothing bounds the azimuth: no
+    range yet (None), or the source may be within ``bound`` of the vehicle."""
     if least is None or bound >= least:
         return math.inf
-    placement = math.asin(bound / least) / math.sqrt(3.0)
-    return math.hypot(sigma, placement)
+    return math.hypot(sigma, uniform_std(math.asin(bound / least)))
 
 
 def _reach(vs: VehicleState) -> float:

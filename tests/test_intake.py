@@ -721,14 +721,14 @@ def test_a_bearing_placed_where_the_estimate_allows_the_source_says_so_not_that_
             in reason, reason
 
 
-def test_a_bearing_in_a_gap_is_placed_when_its_sigma_times_the_range_bounds_the_interpolation(tmp_path):
+def test_a_bearing_in_a_gap_is_placed_with_its_sigma_and_the_interpolations_in_quadrature(tmp_path):
     """paper-2016's step (1 cm: an arrival tolerance of 1 mm), a rover driving 0.1 m/s with
     LOCAL_POSITION_NED at 4 Hz and a goniometer at 4 Hz, the source ~1 m away: once the
     source is estimated, a sample lost while it drives leaves a 0.5 s gap; at 0.375 s into it
-    the default 1 m/s² bounds the interpolation's error by 2.3 cm: far past the tolerance,
-    within the bearing's sigma (0.1 rad) times the least range the estimate allows. Placed,
-    between the samples; with no estimate of the source (its own tolerance alone) the same
-    gap refuses it."""
+    the default 6 m/s² bounds the interpolation's error by 14 cm: far past the tolerance.
+    Placed, between the samples, its sigma and what the 14 cm do to its azimuth at the least
+    range the estimate allows in quadrature (before, the latter alone); with no estimate of
+    the source (its own tolerance alone) the same gap refuses it."""
     source = np.array([0.5, 1.0])
 
     def drive(core, lose: float, samples: int):
@@ -752,6 +752,13 @@ def test_a_bearing_in_a_gap_is_placed_when_its_sigma_times_the_range_bounds_the_
         odometry = {e.payload["time"]: e.payload["belief"] for e in journal.events(("odometry",))}
         assert odometry[7.125][0] == pytest.approx(0.1 * 6.125)
         assert odometry[6.875][0] == pytest.approx(0.1 * 5.875)   # within the cadence: interpolated too
+        row = next(e.payload for e in journal.events(("bearing",)) if e.payload["time"] == 7.125)
+        assert row["placement"] == pytest.approx(0.5 * 6.0 * 0.375 * 0.125, rel=1e-9)
+        assert row["sigma"] > 0.1 and row["sigma_reported"] == 0.1, row
+        # sigma^2 = 0.1^2 + asin(bound / least)^2 / 3: the least range it was raised at is below
+        # the rover's distance from the source (1.006 m), and not far below (the estimate is close)
+        least = row["placement"] / math.sin(math.sqrt(3.0 * (row["sigma"] ** 2 - 0.1 ** 2)))
+        assert 0.5 < least < math.hypot(*(source - [0.1 * 6.125, 0.0])), (least, row)
     finally:
         journal.close()
     other = tmp_path / "no-estimate"
