@@ -673,6 +673,36 @@ def test_a_journal_of_sigmas_another_rule_raised_restores_the_estimate_it_made(t
         _assert_same(_state(restored.est), live)
 
 
+def test_a_bearing_whose_placement_reaches_the_least_range_is_refused_saying_the_source_may_be_within_it(
+        tmp_path, monkeypatch):
+    """A bearing mid-way between two samples 1 s apart (0.75 m off at 6 m/s²): where the
+    estimate allows the source 0.5 m from the vehicle, nothing bounds its azimuth (the source
+    may be within the bound): refused, and its reason says so; at 10 m it is placed, its sigma
+    and asin(0.75 / 10) / sqrt(3) in quadrature. (The least range is set here: the rule, not
+    the estimate, is under test.)"""
+    from robustloc.service.intake import BearingIntake
+
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, step=2.0,
+                           sigma_floor=0.0)
+    mav = _mav(1)
+    least = [0.5]
+    monkeypatch.setattr(BearingIntake, "_least_range", lambda self, at: least[0])
+    with Journal(config.journal) as journal:
+        core = _heading_0_core(config, journal, mav)
+        for t in (1.0, 2.0, 3.0):
+            _position_at(core, mav, t, (t - 1.0, 0.0))
+        _bearing_from(core, 1.5, (0.5, 0.0), (10.0, 10.0), 0.01, 1)
+        assert journal.count("bearing") == 0 and core.counters["bearing.off_its_samples"] == 1
+        reason = core.rejections[-1].reason
+        assert "more than its bearing can tell at 0.5 m (the least range the estimate allows: the source may be " \
+               "within that of where it was)" in reason, reason
+        least[0] = 10.0
+        _bearing_from(core, 2.5, (1.5, 0.0), (10.0, 10.0), 0.01, 2)
+        row = [e.payload for e in journal.events(("bearing",))][-1]
+        assert row["seq"] == 2 and row["placement"] == pytest.approx(0.75, rel=1e-9)
+        assert row["sigma"] == pytest.approx(math.sqrt(0.01 ** 2 + math.asin(0.075) ** 2 / 3.0), rel=1e-9), row
+
+
 def placed_sigma_now(p: dict) -> float:
     """The sigma the rule now gives a journaled bearing row raised as ``bound / least``."""
     from robustloc.service.intake import placed_sigma
