@@ -6,11 +6,15 @@ publishes on ``/out`` and listens on ``/in``; ``side="gcs"`` (ground station, se
 does the opposite. Each Zenoh sample is one raw MAVLink frame, so CRC and signature
 survive the hop (as bluerobotics/mavlink-server's raw driver and zenoh-plugin-mavlink do).
 
-Incoming samples are copied off the Zenoh thread into a bounded queue; one worker
-thread per link decodes them with the link's own pymavlink parser and hands each good
-message to the callbacks (on the worker thread: keep them quick) and to the queue read
-by :meth:`MavlinkLink.recv`. Bad frames are counted in :attr:`MavlinkLink.stats` and
-dropped; the link keeps working.
+Zenoh calls a subscriber's callback on its receiving task, and every sample behind it on
+that link (a get, the vehicle's heartbeat) waits until it returns; past the lease, the link
+closes. So the link's Zenoh callbacks only copy a sample's bytes, with its arrival (monotonic
+s) and whether it came late, into the link's inbox (bounded, or unbounded with
+``inbox_size=0``); one worker thread per link decodes them in arrival order with the link's
+own pymavlink parser and hands each good message to the callbacks (on the worker thread:
+slow callbacks delay the link's messages, never Zenoh) and to the queue read by
+:meth:`MavlinkLink.recv`. Bad frames are counted in :attr:`MavlinkLink.stats` and dropped;
+the link keeps working.
 
 The vehicle's frames (``/out``: telemetry, heartbeats, acks) go out through a Zenoh
 advanced publisher that numbers and caches them (:data:`OUT_CACHE` frames); the ground
@@ -150,15 +154,18 @@ class MavlinkLink:
     system id of the vehicle (key ``<prefix>/<vehicle>/...``). side: "vehicle" or "gcs".
     source_system / source_component: ids put in frames this link sends.
     dialect: pymavlink v20 dialect name. signing: optional :class:`SigningConfig`.
-    queue_size: bound of the inbound and recv queues. recv_queue: keep good messages for
+    queue_size: bound of the recv queue, and of the inbound queue unless ``inbox_size`` is
+    given (0: unbounded, for a reader that must lose nothing; :attr:`backlog` says how deep it
+    got). recv_queue: keep good messages for
     :meth:`recv` (off for a link read only through callbacks, which then queues nothing).
-    Counters of loss: ``dropped`` (the inbound queue was full: a sample never decoded),
+    Counters of loss: ``dropped`` (the inbound queue was full, or still held the sample when
+    the link closed: a sample never decoded),
     ``overflow`` (the recv queue was full: its oldest message, never read, was discarded)
     and, on the gcs side, ``missed`` (frames of the vehicle lost in transit that its cache
     no longer held).
     inline: decode on the Zenoh thread and call the callbacks there, skipping the link's
-    worker (one thread handoff less per frame); only for callbacks that just hand off,
-    like the service's enqueue.
+    worker (one thread handoff less per frame); only for a reader whose callbacks never
+    wait (each holds Zenoh's receiving task, and everything behind it on the link).
     """
 
     COUNTERS = ("received", "sent", "sent_raw", BAD_CRC, BAD_SIGNATURE, UNSIGNED_REJECTED, UNKNOWN_ID,
@@ -178,11 +185,16 @@ class MavlinkLink:
         queue_size: int = 1000,
         recv_queue: bool = True,
         inline: bool = False,
+        inbox_size: int | None = None,
     ) -> None:
         if side not in SIDES:
             raise InputError(f"side must be one of {SIDES}, got {side!r}")
         if not isinstance(queue_size, int) or queue_size < 1:
             raise InputError(f"queue_size must be a positive integer, got {queue_size!r}")
+        if inbox_size is None:
+            inbox_size = queue_size
+        if not isinstance(inbox_size, int) or isinstance(inbox_size, bool) or inbox_size < 0:
+            raise InputError(f"inbox_size must be an integer >= 0 (0: unbounded), got {inbox_size!r}")
         self.vehicle = keys.check_vehicle(vehicle)
         self.prefix = keys.check_prefix(prefix)
         self.side = side
@@ -207,7 +219,9 @@ class MavlinkLink:
         self._ids = (source_system, source_component)
         self._session = session
         self._taps: list[Callable[[bytes], None]] = []
-        self._inbox: queue.Queue[tuple[bytes, bool] | None] = queue.Queue(maxsize=queue_size)
+        #: (frame bytes, came late, arrival monotonic s, another node's frame) per sample
+        self._inbox: queue.Queue[tuple[bytes, bool, float, bool] | None] = queue.Queue(maxsize=inbox_size)
+        self._queued_max = 0
         self._messages: queue.Queue[Any] | None = queue.Queue(maxsize=queue_size) if recv_queue else None
         self._closed = threading.Event()
         self._matched = threading.Event()
@@ -215,6 +229,7 @@ class MavlinkLink:
         self._rx_lock = threading.Lock()
         self._delay = FrameDelay()
         self._late = False
+        self._arrived = time.monotonic()
 
         self._miss_listener: Any = None
         self._matcher: Any = None
@@ -268,6 +283,17 @@ class MavlinkLink:
         outage's, recovered from the vehicle's cache or queued on the way)."""
         return self._late
 
+    @property
+    def arrived(self) -> float:
+        """During a callback: when (monotonic s) the frame being delivered arrived, stamped on
+        Zenoh's thread as it came, however long it then waited in the inbox."""
+        return self._arrived
+
+    @property
+    def backlog(self) -> dict[str, int]:
+        """Samples waiting in the inbound queue now (``queued``) and the most it held (``queued_max``)."""
+        return {"queued": self._inbox.qsize(), "queued_max": self._queued_max}
+
     def add_callback(self, fn: MessageCallback) -> None:
         """Call ``fn(msg)`` for every good message, on the link's worker thread (keep it quick)."""
         if not callable(fn):
@@ -277,10 +303,12 @@ class MavlinkLink:
     def add_peer_callback(self, fn: MessageCallback) -> None:
         """Call ``fn(msg)`` for every good message that *another* node sends on this link's
         own direction (on the gcs side: another ground station's commands to the vehicle),
-        on the Zenoh thread (keep it quick: hand off). Decoded by a codec of their own; with
-        signing, only frames that verify with the link's key (unsigned ones the vehicle
-        would drop are not delivered). Frames put by the link's own session, or with its
-        system and component ids, are skipped. The first call subscribes to the key."""
+        on the link's worker thread in arrival order with the vehicle's own frames (on the
+        Zenoh thread with ``inline``); :attr:`arrived` is the frame's arrival. Decoded by a
+        codec of their own; with signing, only frames that verify with the link's key
+        (unsigned ones the vehicle would drop are not delivered). Frames put by the link's
+        own session, or with its system and component ids, are skipped. The first call
+        subscribes to the key."""
         if not callable(fn):
             raise InputError(f"callback must be callable, got {fn!r}")
         self._peer_callbacks.append(fn)
@@ -297,14 +325,21 @@ class MavlinkLink:
             raise TransportError(f"cannot listen to {self.tx_key}: {exc}") from exc
 
     def _on_peer_sample(self, sample: zenoh.Sample) -> None:
-        chunks, _ = split_frames(sample.payload.to_bytes(), final=True)
+        arrived = time.monotonic()
+        if self._inline:
+            with self._rx_lock:
+                if not self._closed.is_set():
+                    self._arrived = arrived
+                    self._handle_peer(sample.payload.to_bytes())
+            return
+        self._to_inbox((sample.payload.to_bytes(), False, arrived, True))
+
+    def _handle_peer(self, data: bytes) -> None:
+        chunks, _ = split_frames(data, final=True)
         for chunk in chunks:
             if chunk.error is not None:
                 continue
-            with self._rx_lock:
-                if self._closed.is_set():
-                    return
-                msg, error = decode_frame(self._peer_mav, self.dialect, chunk.data)
+            msg, error = decode_frame(self._peer_mav, self.dialect, chunk.data)
             if error is not None or (msg.get_srcSystem(), msg.get_srcComponent()) == self._ids:
                 continue
             self._call(self._peer_callbacks, msg)
@@ -392,7 +427,8 @@ class MavlinkLink:
         return self._matched.wait(timeout)
 
     def close(self) -> None:
-        """Undeclare the Zenoh entities, stop the worker, persist the signing timestamp."""
+        """Undeclare the Zenoh entities, stop the worker (it delivers nothing more: samples
+        still in the inbox are counted ``dropped``), persist the signing timestamp."""
         if self._closed.is_set():
             return
         with self._pub_lock:
@@ -410,6 +446,9 @@ class MavlinkLink:
         except queue.Full:
             pass
         self._worker.join(timeout=5.0)
+        left = sum(1 for item in _drain(self._inbox) if item is not None)
+        if left:
+            self._count("dropped", left)
         if self._signer is not None:
             with self._codec_lock:
                 self._signer.close()
@@ -453,30 +492,42 @@ class MavlinkLink:
                        self.side, self.vehicle, miss.nb)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        arrived = time.monotonic()
         if self._inline:   # decode here and call back at once (callbacks must only hand off)
             with self._rx_lock:
                 if not self._closed.is_set():
-                    self._late = self._delay.late(_stamp(sample), time.time())
+                    self._late, self._arrived = self._delay.late(_stamp(sample), time.time()), arrived
                     self._handle(sample.payload.to_bytes())
             return
         # Zenoh thread: copy the bytes and return
+        self._to_inbox((sample.payload.to_bytes(), self._delay.late(_stamp(sample), time.time()), arrived, False))
+
+    def _to_inbox(self, item: tuple[bytes, bool, float, bool]) -> None:
+        """Queue a sample for the worker, never waiting (on Zenoh's thread)."""
         try:
-            self._inbox.put_nowait((sample.payload.to_bytes(), self._delay.late(_stamp(sample), time.time())))
+            self._inbox.put_nowait(item)
         except queue.Full:
             self._count("dropped")
+            return
+        queued = self._inbox.qsize()
+        if queued > self._queued_max:
+            self._queued_max = queued
 
     def _run(self) -> None:
         wake = 1.0 if self._signer is None else min(1.0, self._signer.config.persist_interval)
-        while True:
+        while not self._closed.is_set():
             try:
                 item = self._inbox.get(timeout=wake)
             except queue.Empty:
-                item = (b"", False)
+                item = ()
             if item is None:
                 return
-            data, self._late = item
-            if data:
-                self._handle(data)
+            if item and self._closed.is_set():   # closed while it waited: not delivered
+                self._count("dropped")
+                return
+            if item:
+                data, self._late, self._arrived, peer = item
+                self._handle_peer(data) if peer else self._handle(data)
             if self._signer is not None:
                 with self._codec_lock:
                     self._signer.maybe_persist()
@@ -530,6 +581,15 @@ class MavlinkLink:
                     self._count("overflow")
                 except queue.Empty:
                     pass
+
+
+def _drain(q: queue.Queue) -> Iterator[Any]:
+    """What ``q`` holds now, taken out."""
+    while True:
+        try:
+            yield q.get_nowait()
+        except queue.Empty:
+            return
 
 
 def _stamp(sample: zenoh.Sample) -> float | None:
