@@ -2,14 +2,21 @@
 
 Threads (STYLE §1: the only module with sessions, threads and an event loop):
 
-- Zenoh and MAVLink-link callbacks only *enqueue* (they never touch GTSAM);
+- Zenoh's callbacks never wait and never decode: each holds Zenoh's receiving task, and
+  every sample behind it on its link, until it returns (past the lease the link closes).
+  A MAVLink sample's bytes and arrival go to its link's inbox (unbounded) and are decoded
+  on the link's thread, which hands the messages on to the worker's queue (and waits
+  there when it is full: push-back); bearings go through a Zenoh channel to a pump
+  thread; queries are answered at once or handed to the worker without waiting;
 - one worker owns the core (graph, planner, journal) and drains the queue;
 - a heartbeat thread sends our HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER) at 1 Hz to every
   vehicle, only while the worker is alive (it refreshes a watchdog every loop).
 
-Queryables under ``<prefix>/service/``: ``state`` and ``health`` are answered from the
-callback with a snapshot the worker refreshes (no GTSAM); ``config`` and ``mission``
-with a payload are handed to the worker and answered by it; a payload under a wildcard
+Queryables under ``<prefix>/service/``: ``state``, ``health`` and ``config`` reads are
+answered from the callback with a snapshot the worker refreshes (no GTSAM, no lock held
+for longer than a copy), so they are answered while the worker is behind; ``config`` and
+``mission`` with a payload are handed to the worker and answered by it (at once with an
+error if its queue is full); a payload under a wildcard
 key expression is refused by every queryable it reaches (a write needs the exact key).
 Every reply carries its queryable's own key, so ``get <prefix>/**`` returns each under
 its name. ``estimate``, ``plan`` and ``diagnostics`` are advanced publishers with a
@@ -23,6 +30,7 @@ finishes the current update, flushes the journal and closes the session.
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import math
@@ -208,6 +216,8 @@ class Service:
         self._queries_lock = threading.Lock()
         self._next_query = 0
         self._queue: queue.Queue = InputQueue(MAX_QUEUE, MAX_QUEUE_BYTES)
+        #: counts that came while the queue was full (:meth:`_enqueue_nowait`), for the worker
+        self._counts: collections.deque = collections.deque()
         self._stop = threading.Event()
         self._stopped = threading.Event()
         self._alive = time.monotonic()
@@ -258,13 +268,16 @@ class Service:
             if self.config.signing_key:
                 signing = SigningConfig(key_file=self.config.signing_key)
             for v in self.config.vehicles:
+                # decoded on the link's thread, never on Zenoh's; an unbounded inbox: Zenoh's
+                # callback never waits, and nothing it delivered is lost (the link's thread
+                # waits for room in the worker's queue instead: _enqueue)
                 link = MavlinkLink(self.session, v, side="gcs", prefix=p, source_system=self.config.system_id,
-                                   source_component=self.config.component_id, signing=signing, inline=True,
-                                   recv_queue=False)
+                                   source_component=self.config.component_id, signing=signing,
+                                   recv_queue=False, inbox_size=0)
+                self.links[v] = link
                 link.add_callback(lambda msg, v=v: self._on_mavlink(v, msg))
                 # another ground station's commands on the same key: the operator takes over
                 link.add_peer_callback(lambda msg, v=v: self._on_station(v, msg))
-                self.links[v] = link
                 if self.tlog_dir is not None:
                     self._tlogs.append(self._open_tlog(v))
                     link.add_frame_tap(self._tlogs[-1].write)
@@ -580,7 +593,7 @@ class Service:
                                  f"(such as {keys.service_queryable(self.config.prefix, 'mission')}), "
                                  f"not {shown!r}: nothing done"))
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
-            self._enqueue(("refused", "get", why))   # counted by the worker, which owns the counters
+            self._enqueue_nowait(("refused", "get", why))   # counted by the worker, which owns the counters
         query.drop()
         return True
 
@@ -600,7 +613,7 @@ class Service:
         if query.payload is not None and query.payload.to_bytes():
             why = read_only_refusal(topic)
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
-            self._enqueue(("refused", topic, why))   # counted by the worker, which owns the counters
+            self._enqueue_nowait(("refused", topic, why))   # counted by the worker, which owns the counters
             return
         latest = self._latest.get(topic, {})
         want = None
@@ -609,7 +622,7 @@ class Service:
                 want = self._selected_vehicle(query.parameters)
             except InputError as exc:
                 query.reply_err(json.dumps({"ok": False, "error": str(exc)}).encode())
-                self._enqueue(("refused", "get", str(exc)))
+                self._enqueue_nowait(("refused", "get", str(exc)))
                 return
         for slot, payload in latest.items():
             if want is None or want == slot:
@@ -635,19 +648,21 @@ class Service:
 
     # -- callbacks (enqueue only) ----------------------------------------------------------
     def _enqueue(self, item: tuple) -> None:
-        """Hand an input to the worker. When the queue is full this blocks until there is
-        room: Zenoh then pushes back on a publisher declared with CongestionControl.BLOCK
-        (and holds whatever else that link carries behind it) instead of anything being
-        dropped. It waits as long as the worker runs (a long update included); only a sample
-        that comes while the service stops, or after its worker ended, is dropped (counted
-        in ``dropped``). The
-        service is *behind* from the first such wait until its worker next finds the queue
-        empty (:meth:`behind_until`)."""
+        """Hand an input to the worker, from the service's own threads (a link's, the bearing
+        pump; never Zenoh's, which must not wait). When the queue is full this blocks until
+        there is room: the link's inbox then holds its frames, and the bearing channel fills
+        until Zenoh pushes back on a publisher declared with CongestionControl.BLOCK,
+        instead of anything being dropped. It waits as long as the worker runs (a long
+        update included); only a sample that comes while the service stops, or after its
+        worker ended, is dropped (counted in ``dropped``). The service is *behind* from the
+        first such wait until its worker next finds the queue empty (:meth:`behind_until`)."""
         try:
             self._queue.put_nowait(item)
             return
         except queue.Full:
-            pass
+            if self._stop.is_set():   # stopping: nothing will take it
+                self.dropped += 1
+                return
         with self._push_lock:
             self._waiting += 1
             self.pushed_back += 1
@@ -688,19 +703,22 @@ class Service:
                 self._behind_since, self._caught_up = None, time.monotonic()
 
     def _on_mavlink(self, vehicle: int, msg: Any) -> None:
-        """A message of ``vehicle``'s link, stamped with its arrival (monotonic s) before it
-        queues: its autopilot's heartbeat is noted as heard then, so a heartbeat waiting
-        behind a burst of bearings still keeps the link alive (ServiceCore.tick); then it goes
-        to the worker like every input, with its stamp (the vehicle's state is judged on when
-        its messages came, not on when a worker behind on its input took them)."""
-        arrived = time.monotonic()
+        """A message of ``vehicle``'s link, on the link's thread, with its arrival (monotonic
+        s, stamped by the link on Zenoh's thread as the sample came): its autopilot's
+        heartbeat is noted as heard then, so a heartbeat waiting behind a burst of bearings
+        still keeps the link alive (ServiceCore.tick); then it goes to the worker like every
+        input, with its stamp (the vehicle's state is judged on when its messages came, not
+        on when a worker behind on its input took them)."""
+        link = self.links[vehicle]
+        arrived = link.arrived
         if msg.get_type() == "HEARTBEAT" and autopilot.from_autopilot(msg, vehicle, self.config.autopilot_component) \
                 and autopilot.not_rover(msg) is None:   # what the worker takes as its heartbeat (handle_mavlink)
             self._heard[vehicle] = arrived
-        self._enqueue(("mavlink", vehicle, msg, self.links[vehicle].late, arrived))
+        self._enqueue(("mavlink", vehicle, msg, link.late, arrived))
 
     def _on_station(self, vehicle: int, msg: Any) -> None:
-        """Another node's message to ``vehicle``: only those that drive it go to the worker."""
+        """Another node's message to ``vehicle`` (on the link's thread): only those that drive
+        it go to the worker."""
         if autopilot.takeover_by(msg, vehicle) is not None:
             self._enqueue(("station", vehicle, msg))
 
@@ -735,7 +753,8 @@ class Service:
 
     def _on_query(self, name: str, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
-        if name in ("state", "health", "config") and not payload:   # reads; a payload is the worker's (a write)
+        # reads, answered here and now (whatever the worker's backlog); a payload is the worker's (a write)
+        if name in ("state", "health", "config") and not payload:
             if name == "health":
                 body = self.health()
             else:
@@ -751,12 +770,18 @@ class Service:
 
     def _queue_request(self, name: str, query: zenoh.Query, payload: bytes) -> None:
         """Hand a request to the worker, to be answered by it or, after QUERY_TIMEOUT s, by
-        its expiry (:meth:`_expire_queries`)."""
+        its expiry (:meth:`_expire_queries`). On Zenoh's thread, which must not wait: with the
+        worker's queue full it is refused at once (nothing done, counted)."""
         with self._queries_lock:
             qid = self._next_query
             self._next_query += 1
             self._queries[qid] = (time.monotonic(), name, query)
-        self._enqueue(("query", name, query, payload, qid))
+        try:
+            self._queue.put_nowait(("query", name, query, payload, qid))
+        except queue.Full:
+            if self._take_query(qid):
+                self._refuse_query(name, query, [f"the worker is behind on its input ({self._queue.qsize()} "
+                                                 "inputs queued): ask again"])
 
     def _take_query(self, qid: int) -> bool:
         """Take request ``qid`` to answer it (False: it was answered already, by its expiry)."""
@@ -780,10 +805,17 @@ class Service:
                                or [f"the worker has not taken it in {now - queued:.1f} s (behind on its input)"])
 
     def _enqueue_nowait(self, item: tuple) -> None:
-        """Hand the worker a count it may lose (the queue full: the worker is behind or stuck)."""
+        """Hand the worker a count (a refusal, bearings missed) without waiting (from Zenoh's
+        thread): with its queue full, beside it (:attr:`_counts`, taken at every loop); lost
+        only if that too is full (counted in ``dropped``)."""
         try:
             self._queue.put_nowait(item)
+            return
         except queue.Full:
+            pass
+        if len(self._counts) < MAX_QUEUE:
+            self._counts.append(item)
+        else:
             self.dropped += 1
 
     # -- worker --------------------------------------------------------------------------
@@ -814,6 +846,8 @@ class Service:
                     else:
                         if not self._queue.empty():
                             self._fell_behind()   # a whole batch and more queued: behind until it drains
+                while self._counts:
+                    self._handle(core, self._counts.popleft(), time.monotonic())
                 core.tick(time.monotonic())
                 # inputs first: the snapshot waits for a quiet moment (at most SNAPSHOT_AGE s)
                 if self._queue.empty() or time.monotonic() - self._refreshed > SNAPSHOT_AGE:
@@ -882,7 +916,8 @@ class Service:
         state["dropped"] = self.dropped
         state["pushed_back"] = self.pushed_back
         state["behind"] = self._behind_since is not None
-        state["links"] = {v: link.stats for v, link in self.links.items()}
+        # each link's counters, and how many of its samples wait to be decoded (and the most that did)
+        state["links"] = {v: {**link.stats, **link.backlog} for v, link in self.links.items()}
         health = core.health(worker_alive=True)
         with self._snapshot_lock:
             self._state, self._health = state, health
