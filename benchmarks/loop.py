@@ -183,8 +183,8 @@ def skeleton(endpoint: str, journal_path: str, compute_ms: float, prefix: str = 
     sys.setswitchinterval(SWITCH_INTERVAL)
     session = open_session(ZenohSettings(listen=(endpoint,)))
     journal = Journal(journal_path) if durable else None
-    link = MavlinkLink(session, 1, side="gcs", prefix=prefix, source_system=255, source_component=190, inline=True,
-                       recv_queue=False)
+    link = MavlinkLink(session, 1, side="gcs", prefix=prefix, source_system=255, source_component=190,
+                       recv_queue=False, inbox_size=0)
     inbox: queue.Queue = queue.Queue(maxsize=4096)
     est_pub = session.declare_publisher(keys.estimate(prefix))
     count = [0]
