@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import struct
 import threading
+import time
 
 import pytest
 from conftest import wait_until
@@ -180,6 +181,62 @@ def test_overflow_and_dropped_count_only_messages_really_lost(zenoh_pair):
         release.set()
         assert wait_until(lambda: slow.stats["received"] + slow.stats["dropped"] == 12, 5.0), slow.stats
         assert slow.stats["dropped"] >= 8 and slow.stats["overflow"] == 0
+    finally:
+        release.set()
+        for link in links:
+            link.close()
+
+
+def test_an_unbounded_inbox_loses_nothing_behind_a_slow_callback_stamps_arrivals_and_a_closed_link_calls_no_more(
+        zenoh_pair):
+    """``inbox_size=0``: a callback stuck on the first frame holds none back from Zenoh: the
+    rest wait in the inbox (its depth in ``backlog``), none dropped although ``queue_size``
+    is 2, and each is delivered in order with the arrival stamped as it came. A link closed
+    with frames still queued delivers none of them (counted ``dropped``) and its worker
+    ends; so does a bounded link's whose inbox was full at close."""
+    vehicle = MavlinkLink(zenoh_pair.a, 1, side="vehicle", source_system=1, source_component=1)
+    reader = MavlinkLink(zenoh_pair.b, 1, side="gcs", source_system=255, source_component=190, queue_size=2,
+                         inbox_size=0, recv_queue=False)
+    bounded = MavlinkLink(zenoh_pair.b, 1, side="gcs", source_system=255, source_component=191, queue_size=3,
+                          recv_queue=False)
+    release = threading.Event()
+    seen: list[tuple[int, float]] = []
+
+    def stuck(msg) -> None:
+        seen.append((msg.get_seq(), reader.arrived))
+        release.wait(10)
+
+    reader.add_callback(stuck)
+    bounded.add_callback(lambda msg: release.wait(10))
+    links = (vehicle, reader, bounded)
+    try:
+        assert vehicle.wait_for_peer(5.0) and reader.wait_for_peer(5.0)
+        assert wait_until(lambda: vehicle._matcher.matching_status.matching, 5.0)
+        for _ in range(20):
+            vehicle.send(heartbeat(vehicle))
+        assert wait_until(lambda: reader.backlog["queued"] == 19, 5.0), reader.backlog
+        assert reader.stats["dropped"] == 0 and reader.backlog["queued_max"] >= 19
+        released = time.monotonic()
+        release.set()
+        assert wait_until(lambda: len(seen) == 20, 5.0), len(seen)
+        assert [s for s, _ in seen] == list(range(20))
+        # stamped as they came, not when the stuck callback let them through
+        assert all(arrived < released for _, arrived in seen), (released, seen)
+        assert [a for _, a in seen] == sorted(a for _, a in seen)
+        release.clear()
+        for _ in range(10):
+            vehicle.send(heartbeat(vehicle))
+        assert wait_until(lambda: reader.backlog["queued"] == 9, 5.0), reader.backlog
+        assert wait_until(lambda: bounded.stats["dropped"] >= 1, 5.0), bounded.stats   # its inbox is full
+        closers = [threading.Thread(target=link.close) for link in (reader, bounded)]
+        for t in closers:
+            t.start()
+        assert wait_until(lambda: reader._closed.is_set() and bounded._closed.is_set(), 5.0)
+        release.set()   # the callbacks in progress return; nothing more is delivered
+        for t in closers:
+            t.join(10)
+        assert not reader._worker.is_alive() and not bounded._worker.is_alive()
+        assert len(seen) == 21 and reader.stats["dropped"] == 9, (len(seen), reader.stats)
     finally:
         release.set()
         for link in links:

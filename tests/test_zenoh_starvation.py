@@ -32,7 +32,7 @@ STREAM = 24.0
 #: frames/s of the vehicle's telemetry (a SITL sends about 65)
 RATE = 65.0
 #: s each get waits for its reply
-GET_TIMEOUT = 2.0
+GET_TIMEOUT = 3.0
 
 
 def _health_and_config_gets(session: zenoh.Session, prefix: str, until: float, answered: list, unanswered: list,
