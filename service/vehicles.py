@@ -256,7 +256,9 @@ class VehicleState:
     arrival_wall: float = 0.0
     ready_wall: float = 0.0          # wall when the link last became ready
     commanded: bool = False          # the service has had it ready (GUIDED, armed) since it started
-    back_wall: float | None = None   # wall when its heartbeat last came back after a loss (or a restart of ours)
+    #: clock s the heartbeat that last brought it back after a loss (or a restart of ours)
+    #: arrived (the transport's stamp): its own failsafe's window counts from there
+    back_wall: float | None = None
     back_after_restart: bool = False  # ... and that was the service's restart, not a lost link
     #: (mode, armed) the journal says the service last left the vehicle in (GUIDED, armed once
     #: it was ready), set by a restart and judged against by its first heartbeat; None when the
@@ -299,8 +301,8 @@ class VehicleState:
     #: sent first would overwrite unseen; None: no wait (also once the vehicle leaves GUIDED/armed
     #: or is its operator's: its next GUIDED is judged by that mode change)
     report_gate: float | None = None
-    #: wall s of the vehicle's latest reported destination (POSITION_TARGET_*), None: none since
-    #: the service heard it (its SRn_EXT_STAT may be 0)
+    #: clock s the vehicle's latest reported destination (POSITION_TARGET_*) arrived, None: none
+    #: since the service heard it (its SRn_EXT_STAT may be 0); against :attr:`back_wall`
     report_wall: float | None = None
     #: the vehicle had reported a destination before the outage the gate waits after: it streams
     #: them, so none at all once it is back means it has none (its GUIDED was entered again)
@@ -633,7 +635,7 @@ class VehicleControl:
                     vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
                 self.reject("mavlink", f"vehicle {vehicle} refused command {tm.command}: result {tm.result}")
         elif isinstance(tm, ReportedTarget):
-            self._on_reported_target(vs, tm, now)
+            self._on_reported_target(vs, tm, now, arrived)
         elif isinstance(tm, MissionRequest):
             if tm.target_system in vs.mission_requests or len(vs.mission_requests) < MAX_OTHER_SYSTEMS:
                 vs.mission_requests[tm.target_system] = arrived
@@ -730,7 +732,7 @@ class VehicleControl:
             return
         self._taken_by_station(vs, f"system {ack.target_system} gave it a guided waypoint (MISSION_ACK accepted)")
 
-    def _on_reported_target(self, vs: VehicleState, rt: ReportedTarget, now: float) -> None:
+    def _on_reported_target(self, vs: VehicleState, rt: ReportedTarget, now: float, arrived: float) -> None:
         """The destination the vehicle reports in GUIDED (ArduPilot Rover streams
         POSITION_TARGET_GLOBAL_INT in its extended-status group): one the service did not
         send is an operator's "fly to here" over a link the service does not hear
@@ -739,10 +741,11 @@ class VehicleControl:
         previous one until the next is taken, and before a report has shown one of them
         (at the start, after a resume) whatever the vehicle had, for ``heartbeat_timeout`` s
         after the first was sent. Judged only while the service drives it in GUIDED and has
-        sent it a target; a geodetic report waits for the vehicle's EKF origin."""
+        sent it a target; a geodetic report waits for the vehicle's EKF origin. ``arrived``: clock s
+        the report arrived (:attr:`VehicleState.report_wall`)."""
         if not self.config.target_reports:
             return
-        vs.report_wall = now
+        vs.report_wall = arrived
         if not self._watching(vs) or vs.mode != GUIDED or not vs.own_targets:
             return
         if rt.geodetic:
@@ -974,7 +977,7 @@ class VehicleControl:
             vs.clock_checked = not (vs.telemetry or vs.pose_times)
             vs.link = Link.CONFIGURING
             if back or restored:   # the service's link to it was down: lost, or the service was
-                vs.back_wall, vs.back_after_restart = now, restored
+                vs.back_wall, vs.back_after_restart = arrived, restored
                 if self.config.target_reports and vs.own_targets and guided and vs.control == Control.SERVICE:
                     # its destination may be an operator's now: seen before any target is sent
                     vs.report_gate = now + self.config.heartbeat_timeout
@@ -1001,8 +1004,10 @@ class VehicleControl:
             # Seen just after the link came back, or on the service's restart (heartbeats of
             # the outage arrive first), a failsafe's mode, still armed, is most likely the
             # vehicle's failsafe for the service's own lost link (FAILSAFE_MODES); a disarm or
-            # a pilot's mode never is
-            back = vs.back_wall is not None and now - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
+            # a pilot's mode never is. "Just after" is between the two heartbeats' arrivals: a
+            # worker that stalled, then took what queued meanwhile, does not bring a later
+            # mode change (an operator's HOLD) into the window
+            back = vs.back_wall is not None and arrived - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
             own = back and vs.armed and vs.mode in FAILSAFE_MODES
             if not (own and self.config.auto_resume_after_own_failsafe):
                 where = ("" if not back else " while the service was down" if vs.back_after_restart

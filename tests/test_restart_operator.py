@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL
 from robustloc.errors import ConfigError
 from robustloc.service.journal import Journal
-from test_faults_reboot import Rovers
+from test_faults_reboot import Rovers, _frame
 
 
 def _driven(tmp_path, vehicles=(1,), steps: int = 4, **cfg) -> Rovers:
@@ -167,6 +167,56 @@ def test_a_pilots_change_after_a_lost_link_is_the_operators_whatever_auto_resume
         vs = rig.core.vehicles[1]
         assert vs.control == "paused-by-operator" and "while its link was lost" in vs.control_reason
         assert rig.out.sent[n:] == []
+    finally:
+        rig.journal.close()
+
+
+@pytest.mark.parametrize("hold_after,taken_after,own", [
+    # the worker stalls right after the heartbeat that brings the link back arrived, then takes
+    # it and what queued meanwhile at once: a HOLD that arrived past the window is an operator's
+    ("past", "stall", False),
+    # the HOLD arrived within the window but a stalled worker takes it past it: the own failsafe
+    ("within", "stall_after", True),
+    ("within", "at_once", True),
+    ("past", "at_once", False),
+])
+def test_the_own_failsafe_window_counts_from_the_heartbeats_arrivals_not_from_a_stalled_worker(
+        tmp_path, hold_after, taken_after, own):
+    """``auto_resume_after_own_failsafe``: a failsafe's HOLD (armed) is the vehicle's own only
+    within 2 x heartbeat_timeout s of the heartbeat that brought its link back, counted between
+    the two heartbeats' arrivals (the transport's stamps), not between when a worker that
+    stalled took them."""
+    rig = _driven(tmp_path, auto_resume_after_own_failsafe=True)
+    try:
+        vs, window = rig.core.vehicles[1], 2.0 * rig.config.heartbeat_timeout
+        rig.now += 10.0
+        rig.core.tick(rig.now)
+        assert vs.link == "lost"
+
+        def heartbeat(mode: int, arrived: float) -> None:
+            m = rig.mav[1].heartbeat_encode(10, 3, 1 | 128, mode, 4)
+            rig.core.handle_mavlink(1, _frame(rig, 1, m), rig.now, arrived=arrived)
+
+        t0 = rig.now   # the heartbeat that brings the link back arrives; 1 Hz after it
+        hold_at = t0 + (window + 1.0 if hold_after == "past" else window - 1.0)
+        arrivals = [t0 + k for k in range(int(hold_at - t0))]
+        if taken_after != "stall":   # each taken as it comes, up to the HOLD
+            for a in arrivals:
+                rig.now = a
+                heartbeat(GUIDED, a)
+            arrivals = []
+        rig.now = hold_at + (window + 2.0 if taken_after == "stall_after" else 0.0)
+        if taken_after == "stall":
+            rig.now = hold_at + 0.5   # all of them at once, the first window + 1.5 s late
+        for a in arrivals:
+            heartbeat(GUIDED, a)
+        assert vs.link == "configuring" and vs.control == "service"
+        heartbeat(HOLD, hold_at)
+        assert (vs.control == "service") == own, (vs.control, vs.control_reason, vs.back_wall, t0)
+        if not own:
+            # no longer "while its link was lost": the link had been back for longer than the window
+            assert vs.control_reason == "left GUIDED/armed (mode 4, armed True) without a command of the service", \
+                vs.control_reason
     finally:
         rig.journal.close()
 
