@@ -418,16 +418,27 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
 
 def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, step: float, motion: MotionNoise,
                              bearing_std: float, model_sigma: float = 0.0, pending=(),
-                             reference_range: float | None = None, steps_left: int | None = None) -> Knowledge:
+                             reference_range: float | None = None, steps_left: int | None = None,
+                             moved=None) -> Knowledge:
     """What ``vehicle`` knows, read off an estimator (graphs.estimator) the one way the
     service and the comparison both use: its bearing arrays, its latest pose estimate, the
     source estimate of ``snapshot`` (the estimator's last EstimateSnapshot, or None), the
     (u_K, s) joint covariance when the rule needs it, and the vehicle's own first and
     latest bearings. ``pending``: the other vehicles' targets (P, 2) not yet measured;
-    ``steps_left``: the vehicle's steps left in the mission, this one included (None: no known end)."""
+    ``steps_left``: the vehicle's steps left in the mission, this one included (None: no known end).
+    ``moved``: (dx, dy) m, world frame, the vehicle has driven by its own odometry since its
+    latest pose, not in the graph (no bearing was taken where it stopped: an operator drove
+    it, a move's bearing never came): the next step is scored from that pose plus ``moved``,
+    where the vehicle is, with the pose's covariance; None: from the pose (a comparison's
+    vehicle always plans at its latest pose)."""
     rule = parse_rule(rule)
     positions, azimuths = est.bearing_arrays()
     pose = est.pose(vehicle)
+    if moved is not None:
+        moved = np.asarray(moved, dtype=float).reshape(-1)
+        if moved.shape != (2,) or not np.isfinite(moved).all():
+            raise InputError(f"moved must be a finite (dx, dy), got {moved!r}")
+        pose[:2] += moved
     first, last = est.bearings.own(vehicle)
     own_pos = own_az = first_az = None
     if last is not None:

@@ -37,7 +37,7 @@ from robustloc.service.api import ServiceApi
 from robustloc.service.config import ServiceConfig
 from robustloc.service.heap import TRIM_EVERY, trim_heap
 from robustloc.service.history import spill_beside
-from robustloc.service.intake import BearingIntake
+from robustloc.service.intake import MIN_MOVE, BearingIntake
 from robustloc.service.journal import Journal
 from robustloc.service.recovery import ProgressHook, Recovery, apply_event, estimator_config, journaled_plan
 from robustloc.service.vehicles import ATTITUDE_WALL_GRACE, Control, Link, M, Mission, Phase, VehicleControl, VehicleState
@@ -478,10 +478,20 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         know = knowledge_from_estimator(self.est, self.snapshot, vs.vehicle, rule, step=self._step(),
                                         motion=sc.motion_noise, bearing_std=sc.bearing_std,
                                         model_sigma=sc.model_sigma, pending=pending,
-                                        steps_left=max(c.max_steps - vs.steps, 1) if c.max_steps else None)
+                                        steps_left=max(c.max_steps - vs.steps, 1) if c.max_steps else None,
+                                        moved=self._moved_since_pose(vs))
         dec = next_heading(know, rule, self._rule_rng if rng is None else rng)
         label = dec.used if dec.mode in ("plan", "warmup", "fallback-identification") else dec.mode
         return dec, label or rule.name
+
+    def _moved_since_pose(self, vs: VehicleState) -> tuple[float, float] | None:
+        """How far ``vs`` drove, by its telemetry, since the estimator's latest pose of it
+        (:meth:`VehicleState.moved_since_pose`; as the intake's rule, below MIN_MOVE of a step
+        it has not moved): its next step is scored from where it is, as its target is offset
+        from its newest sample (:meth:`_choose`). After a hand-back that is the operator's
+        drive; after a re-plan for want of a bearing, the move made."""
+        track = self.est.tracks.get(vs.vehicle)
+        return None if track is None else vs.moved_since_pose(track.last, MIN_MOVE * self._step())
 
     def publish_estimate(self) -> None:
         snap = self.snapshot

@@ -371,8 +371,25 @@ class VehicleState:
         k = self.pose_at(t)
         if k + 1 < len(self.pose_times) and self.pose_times[k + 1] - t < t - self.pose_times[k]:
             k += 1
-        old = len(self.pose_times) - len(self.pose_beliefs)
-        return k, (self.pose_beliefs[k - old] if k >= old else None)
+        return k, self.pose_belief(k)
+
+    def pose_belief(self, k: int) -> tuple[float, float] | None:
+        """Believed (x, y) of pose ``k`` (None for one older than the newest HOT_ROWS, or none)."""
+        n = 0 if self.pose_times is None else len(self.pose_times)
+        old = n - len(self.pose_beliefs)
+        return self.pose_beliefs[k - old] if old <= k < n else None
+
+    def moved_since_pose(self, k: int, least: float) -> tuple[float, float] | None:
+        """(dx, dy) m from pose ``k``'s belief to the newest telemetry sample: how far its own
+        odometry says the vehicle drove since that pose (an operator's drive, a move whose
+        bearing never came); None when no farther than ``least`` m (it is at that pose), or
+        without telemetry or that pose's belief."""
+        at = self.pose_belief(k)
+        if at is None or not self.telemetry:
+            return None
+        d = (self.telemetry[-1][1] - at[0], self.telemetry[-1][2] - at[1])
+        return d if math.hypot(*d) > least else None
+
 
     def pose_at(self, t: float) -> int:
         """Index of the newest pose at or before vehicle time ``t`` (1 ns; 0 before the first).

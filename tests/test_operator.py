@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 from robustloc.sim.telemetry import latlon
+from test_restart_operator import rule_headings_from_where_it_is
 from test_sim_mavproxy import MAVPROXY, Lines
 
 PAPER = PRESETS["paper-2016"]
@@ -124,19 +126,40 @@ def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, ope
 
 @pytest.mark.slow
 @pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
-def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_path):
+@pytest.mark.parametrize("stop", ["arrives", "held"])
+def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_path, stop):
     """MAVProxy takes the rover on its way to the service's target (MANUAL), flies it 12 m
     elsewhere ("guided"), and the resume hands it back: the service gives the old move up
-    and plans from the operator's point (one step away), not back to the old target."""
-    field = PRESETS["field-100m"]
+    and plans from where the operator left it, one step away in the direction its decision
+    rule scores best from there, not back to the old target. ``arrives``: the rover gets
+    there (and takes a bearing there, as on every arrival); ``held``: the operator holds it
+    (HOLD) on its way, where no bearing is taken, so the estimator's latest pose of it is
+    metres behind where it is."""
     pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=8, scenario="field-100m",
                                                      params=(("WP_SPEED", 1.0),))   # 2 s a step
+    resumed, seen = threading.Event(), []
+
+    def first_plan_after_the_resume(topic: str, payload: bytes) -> None:
+        # on the worker, right after the plan was made: the state the decision was made on
+        if topic != "plan" or not resumed.is_set() or seen:
+            return
+        try:
+            seen.append((vs.heading, vs.target, vs.telemetry[-1], rule_headings_from_where_it_is(svc.core, vs)))
+        except Exception as exc:  # noqa: BLE001 - said by the test's assertion
+            seen.append(exc)
+
     try:
         with Service(config, session=pair.a) as svc, sitl:
             vs = svc.core.vehicles[1]
+            svc.listeners.append(first_plan_after_the_resume)
             assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
-            assert wait_until(lambda: vs.steps >= 2 and vs.phase == "moving" and sitl.state().moving, 60), \
-                (vs.steps, vs.phase)
+
+            def planning() -> bool:   # the rule plans (no fallback before the source is estimated)
+                plan = svc.core.last_plan.get(1)
+                return (vs.steps >= 2 and vs.phase == "moving" and sitl.state().moving and plan is not None
+                        and not plan.criterion.startswith("fallback"))
+
+            assert wait_until(planning, 120), (vs.steps, vs.phase, svc.core.last_plan.get(1))
             _say(proc, "mode MANUAL")
             assert wait_until(lambda: vs.control == "paused-by-operator", 10), "\n".join(out.lines[-20:])
             assert vs.phase == "moving", vs.phase   # taken on its way
@@ -147,20 +170,32 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
             _say(proc, "mode GUIDED")
             assert out.wait_for("Mode GUIDED", 10), "\n".join(out.lines[-20:])
             _say(proc, "guided {:.7f} {:.7f} 0".format(*latlon(np.array(there))))
-
-            def at_operators_point() -> bool:
-                rover = sitl.state()
-                return not rover.moving and math.dist(rover.believed[:2], there) < 0.05
-
-            assert wait_until(at_operators_point, 60), (sitl.state(), there, out.lines[-10:])
+            if stop == "held":
+                assert wait_until(lambda: math.dist(sitl.state().believed[:2], (x, y)) > 6.0, 60), sitl.state()
+                _say(proc, "mode HOLD")
+            else:
+                assert wait_until(lambda: math.dist(sitl.state().believed[:2], there) < 0.05, 60), \
+                    (sitl.state(), there, out.lines[-10:])
+            assert wait_until(lambda: not sitl.state().moving, 30), sitl.state()
+            where = tuple(sitl.state().believed[:2])
+            assert (stop == "held") == (math.dist(where, there) > 1.0), (where, there)
             assert vs.control == "paused-by-operator"
             sent, resent = svc.core.counters["command.target"], svc.core.counters["command.target_resent"]
             steps = vs.steps
+            resumed.set()
             reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
             assert reply["ok"], reply
-            assert wait_until(lambda: svc.core.counters["command.target"] > sent, 30), (vs.link, vs.phase)
+            assert wait_until(lambda: svc.core.counters["command.target"] > sent and seen, 30), (vs.link, vs.phase)
             assert svc.core.counters["command.target_resent"] == resent
-            assert math.dist(vs.target, there) == pytest.approx(field.step, abs=0.05), (vs.target, there, old)
+            assert not isinstance(seen[0], Exception), seen[0]
+            heading, target, (_t, tx, ty), (from_there, from_pose) = seen[0]
+            assert math.dist(target, where) == pytest.approx(PRESETS["field-100m"].step, abs=0.05), \
+                (target, where, old)
+            # in the plan's direction from where the rover is, the one its rule scores best from there
+            assert math.atan2(target[1] - ty, target[0] - tx) == pytest.approx(heading, abs=1e-6)
+            assert heading == pytest.approx(from_there, abs=1e-9), (heading, from_there, from_pose)
+            if stop == "held":   # scored from the estimator's latest pose, 6 m and more behind, it is another
+                assert abs(math.remainder(from_there - from_pose, math.tau)) > 1e-6, (from_there, from_pose)
             assert wait_until(lambda: vs.steps >= steps + 2, 60), (vs.steps, steps)   # and the mission goes on
     finally:
         _close(proc, pair)

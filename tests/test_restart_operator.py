@@ -7,11 +7,16 @@ vehicle alone. The same over the SITL rover, Zenoh and UDP: tests/test_restart_o
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL
 from robustloc.errors import ConfigError
+from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
 from robustloc.service.journal import Journal
 from test_faults_reboot import Rovers, _frame
 
@@ -43,6 +48,27 @@ def _heard(rig: Rovers, v: int, mode: int, armed: bool, seconds: float = 5.0) ->
         rig.position(v)
         rig.now += 0.5
         rig.core.tick(rig.now)
+
+
+def rule_headings_from_where_it_is(core, vs) -> tuple[float, float]:
+    """The heading (rad) the service's decision rule gives ``vs`` now scored from where its
+    newest telemetry sample puts it (the estimator's latest pose of it plus the drive its
+    odometry shows since that pose), and the one scored from that pose itself."""
+    c, sc = core.config, core.mission_model
+    rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
+    # the belief of the estimator's latest pose of it (a bearing staged for the coming update
+    # may have added a newer pose the estimator does not have yet)
+    k = len(core.est.tracks[vs.vehicle].poses) - 1
+    at = vs.pose_beliefs[k - (len(vs.pose_times) - len(vs.pose_beliefs))]
+    pending = [o.target for o in core.vehicles.values()
+               if o is not vs and o.target is not None and o.phase in ("moving", "awaiting-bearing")]
+    know = knowledge_from_estimator(core.est, core.snapshot, vs.vehicle, rule, step=core._step(),
+                                    motion=sc.motion_noise, bearing_std=sc.bearing_std,
+                                    model_sigma=sc.model_sigma, pending=pending,
+                                    steps_left=max(c.max_steps - vs.steps, 1) if c.max_steps else None)
+    here = know.current + np.array(vs.telemetry[-1][1:]) - np.array(at)
+    return (next_heading(dataclasses.replace(know, current=here), rule).heading,
+            next_heading(know, rule).heading)
 
 
 def _modes_sent(rig: Rovers, v: int) -> list[tuple[int, float]]:
@@ -594,7 +620,7 @@ def test_a_vehicle_handed_back_mid_move_is_planned_from_where_its_operator_left_
     elsewhere; the hand-back gives that move up (the target was planned from where the
     vehicle was), as the journal read back after a restart does: no target re-sent, the next
     plan starts where the operator left it; the restored state says what the live one says."""
-    rig = _driven(tmp_path)
+    rig = _driven(tmp_path, steps=30)   # the source estimated: the rule plans (no fallback)
     vs = rig.core.vehicles[1]
     assert vs.phase == "moving" and vs.target is not None
     old = vs.target
@@ -614,6 +640,14 @@ def test_a_vehicle_handed_back_mid_move_is_planned_from_where_its_operator_left_
         x, y = again.pos[1]
         step = again.core.mission_model.step
         assert abs(((restored.target[0] - x) ** 2 + (restored.target[1] - y) ** 2) ** 0.5 - step) < 1e-6
+        # and in the plan's direction from there, the direction the rule scores best from where
+        # the vehicle is (no bearing was taken there: the estimator's latest pose is 10 m behind)
+        _t, tx, ty = restored.telemetry[-1]   # where it is (float32 on the wire)
+        assert math.atan2(restored.target[1] - ty, restored.target[0] - tx) == \
+            pytest.approx(restored.heading, abs=1e-6)
+        from_there, from_pose = rule_headings_from_where_it_is(again.core, restored)
+        assert restored.heading == pytest.approx(from_there, abs=1e-9), (restored.heading, from_there, from_pose)
+        assert abs(math.remainder(from_there - from_pose, math.tau)) > 0.1   # the test tells the two apart
         assert again.core.counters["command.target_resent"] == 0 and rig.core.counters["command.target_resent"] == \
             resent
     finally:
