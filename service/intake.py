@@ -266,8 +266,7 @@ class BearingIntake:
                 self._staged.append(("odometry", v, ev))
                 vs.add_pose(b.time, belief)
             k = len(vs.pose_times) - 1
-        completes = (vs.phase == Phase.AWAITING_BEARING and vs.arrival_time is not None
-                     and b.time >= vs.arrival_time - 1e-6)
+        completes = vs.completes_step(b.time)
         if completes:
             vs.phase = Phase.COMPLETING
         ev = {"vehicle": v, "pose_index": k, "azimuth": b.azimuth, "azimuth_raw": b.azimuth, "frame": b.frame,

@@ -26,7 +26,10 @@ failsafe of a ready vehicle that the service did not command puts that vehicle i
 silence, once its clock shows it was no reboot, :attr:`VehicleState.boot_like`; nothing is
 sent meanwhile): journaled, counted, shown on ``service/mission`` and ``service/health``;
 from then on the service sends it nothing (no mode, no arm, no
-target) until ``{"command": "resume", "vehicle": N}``. The one configured exception,
+target) until ``{"command": "resume", "vehicle": N}``, and what the operator does with it is
+no step of the service's: no arrival is seen, a bearing taken meanwhile is kept as any
+bearing but completes no step, and the resume gives up the step it was on and plans the
+next from where the vehicle is (:meth:`VehicleState.handed_back`). The one configured exception,
 ``auto_resume_after_own_failsafe``, applies only to a failsafe's mode (FAILSAFE_MODES, still
 armed) seen when the service's link to the vehicle comes back (its heartbeat was lost, or
 the service restarted): the failsafe was then most likely the service's own link's. Across
@@ -222,6 +225,9 @@ class VehicleState:
     phase: Phase = Phase.IDLE
     control: Control = Control.SERVICE
     control_reason: str = ""
+    #: vehicle clock s of its newest sample when its operator took it (None: the service's, or
+    #: taken before a restart): a bearing taken by then can still complete the service's step
+    operator_since: float | None = None
     hb_wall: float | None = None     # clock s the worker took its autopilot's last heartbeat
     #: clock s that heartbeat arrived (the transport's stamp; when it was taken where nothing stamps it)
     hb_heard: float | None = None
@@ -390,7 +396,6 @@ class VehicleState:
         d = (self.telemetry[-1][1] - at[0], self.telemetry[-1][2] - at[1])
         return d if math.hypot(*d) > least else None
 
-
     def pose_at(self, t: float) -> int:
         """Index of the newest pose at or before vehicle time ``t`` (1 ns; 0 before the first).
         The times are sorted, so a time within the newest HOT_ROWS poses (every bearing the
@@ -423,12 +428,23 @@ class VehicleState:
 
     def handed_back(self) -> None:
         """Its operator hands it back (a resume, live or read back from the journal): the
-        service's again, its moves without a bearing counted from 0, and a move it was on
-        given up: that target was planned from where the vehicle was when the operator took
-        it, not from where the operator left it, so the service plans afresh from there."""
+        service's again, its moves without a bearing counted from 0, and a step it was on
+        given up (driving to its target, or arrived and awaiting its bearing): that target
+        was planned from where the vehicle was when the operator took it, and the vehicle is
+        where the operator left it, so the service plans afresh from there."""
         self.control, self.control_reason, self.blind_moves = Control.SERVICE, "", 0
-        if self.phase == Phase.MOVING:
-            self.phase, self.target, self.plan_time = Phase.IDLE, None, None
+        self.operator_since = None
+        if self.phase in (Phase.MOVING, Phase.AWAITING_BEARING):
+            self.phase, self.target, self.plan_time, self.arrival_time = Phase.IDLE, None, None, None
+
+    def completes_step(self, t: float) -> bool:
+        """A bearing taken at vehicle time ``t`` s completes its step: it arrived and awaits
+        one, ``t`` is at or after the arrival, and the service had the vehicle when it was
+        taken (one its operator had by then is kept as any bearing: the operator may have
+        driven it off the target, and the step is given up at the hand-back)."""
+        if self.phase != Phase.AWAITING_BEARING or self.arrival_time is None or t < self.arrival_time - 1e-6:
+            return False
+        return self.control == Control.SERVICE or (self.operator_since is not None and t <= self.operator_since + 1e-6)
 
     def starved(self, limit: int) -> bool:
         """Its next move would be one more than ``limit`` in a row without a new bearing."""
@@ -1115,8 +1131,9 @@ class VehicleControl:
 
     def _check_arrival(self, vs: VehicleState, now: float) -> None:
         """A moving vehicle whose newest telemetry sample is within ``arrival_tolerance`` of its
-        target has arrived: it awaits the bearing that completes its step."""
-        if vs.phase != Phase.MOVING or vs.target is None or not vs.telemetry:
+        target has arrived: it awaits the bearing that completes its step. Only while the
+        service drives it: an operator who drives it there made no step of the service's."""
+        if vs.phase != Phase.MOVING or vs.target is None or not vs.telemetry or vs.control != Control.SERVICE:
             return
         t, x, y = vs.telemetry[-1]
         if math.hypot(x - vs.target[0], y - vs.target[1]) <= self._tolerance():
@@ -1508,7 +1525,7 @@ class VehicleControl:
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason},
                             vehicle=vs.vehicle)
         vs.report_gate = None
-        vs.control, vs.control_reason = Control.OPERATOR, reason
+        vs.control, vs.control_reason, vs.operator_since = Control.OPERATOR, reason, vs.newest_time
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
         self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "

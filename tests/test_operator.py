@@ -202,6 +202,50 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_an_operator_who_drives_the_rover_to_the_services_target_makes_no_step_and_its_bearing_is_kept(tmp_path):
+    """MAVProxy takes the rover on its way to the service's target (MANUAL) and flies it
+    there itself ("guided" to that point): the rover arrives and takes its bearing there, as
+    on every arrival. The bearing is kept (journaled, in the estimate) but the operator's
+    arrival is no step of the service's: the step count stays, nothing is sent while the
+    operator has the rover, and the resume plans the next move from where it is."""
+    pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=8, scenario="field-100m",
+                                                     params=(("WP_SPEED", 1.0),))   # 2 s a step
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs = svc.core.vehicles[1]
+            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: vs.steps >= 2 and vs.phase == "moving" and sitl.state().moving, 60), \
+                (vs.steps, vs.phase)
+            _say(proc, "mode MANUAL")
+            assert wait_until(lambda: vs.control == "paused-by-operator", 10), "\n".join(out.lines[-20:])
+            assert vs.phase == "moving", vs.phase   # taken on its way
+            target, steps, used = vs.target, vs.steps, vs.bearings_used
+            _say(proc, "mode GUIDED")
+            assert out.wait_for("Mode GUIDED", 10), "\n".join(out.lines[-20:])
+            sent = _commands(svc)
+            _say(proc, "guided {:.7f} {:.7f} 0".format(*latlon(np.array(target))))
+            # there, and its arrival bearing taken there and kept
+            assert wait_until(lambda: vs.bearings_used > used, 60), (sitl.state(), target, out.lines[-10:])
+            assert math.dist(sitl.state().believed[:2], target) <= svc.core._tolerance(), (sitl.state(), target)
+            assert (vs.steps, vs.phase, vs.control) == (steps, "moving", "paused-by-operator")
+            assert _commands(svc) == sent
+            reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
+            assert reply["ok"], reply
+            assert wait_until(lambda: svc.core.counters["command.target"] > sent[2], 30), (vs.link, vs.phase)
+            assert vs.steps == steps and svc.core.counters["command.target_resent"] == sent[3]
+            here = sitl.state().believed[:2]
+            assert math.dist(vs.target, here) == pytest.approx(PRESETS["field-100m"].step, abs=0.05), (vs.target, here)
+            assert wait_until(lambda: vs.steps >= steps + 1, 60), (vs.steps, steps)   # its own step, then
+    finally:
+        _close(proc, pair)
+    with Journal(config.journal) as j:
+        bearings = [e.payload for e in j.events(("bearing",))]
+    assert bearings[used]["completes_step"] is False, bearings[used]   # the operator's arrival's
+    assert any(b["completes_step"] for b in bearings[used + 1:])
+
+
+@pytest.mark.slow
 def test_a_pause_from_the_api_stops_all_commanding(tmp_path):
     pair = open_zenoh_pair()
     config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=72, journal=str(tmp_path / "j.db"))

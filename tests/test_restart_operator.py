@@ -15,6 +15,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL
+from robustloc.bridges.messages import Bearing
 from robustloc.errors import ConfigError
 from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
 from robustloc.service.journal import Journal
@@ -343,6 +344,54 @@ def test_in_a_fleet_the_rebooted_vehicle_stays_out_after_a_restart_and_the_other
         assert [m for v, m in again.out.sent if v == 2] == []
     finally:
         again.journal.close()
+
+
+@pytest.mark.parametrize("taken", ["before", "after"])
+def test_a_bearing_taken_while_the_operator_has_the_vehicle_is_kept_and_completes_no_step(tmp_path, taken):
+    """The vehicle arrives at the service's target and its operator takes it (MANUAL) before
+    the step's bearing came. A bearing taken by then (its time at the takeover: the step's,
+    delivered late) completes the step; one taken after it is kept (journaled, in the
+    estimate) but completes nothing: the operator may have driven it off, and no step is the
+    operator's. Either way nothing is sent to it, and the resume plans from where it is."""
+    rig = _driven(tmp_path)
+    try:
+        vs, c = rig.core.vehicles[1], rig.core.counters
+        rig.t_ms[1] += 100
+        rig.now += 0.05
+        rig.position(1)   # at the target
+        assert vs.phase == "awaiting-bearing"
+        arrived_ms, steps, used = rig.t_ms[1], vs.steps, vs.bearings_used
+        rig.heartbeat(1, MANUAL, True)
+        assert vs.control == "paused-by-operator", vs.control_reason
+        if taken == "after":   # the operator drove it 3 m off, where the sensor took a bearing
+            rig.pos[1] = (rig.pos[1][0] + 3.0, rig.pos[1][1])
+            for _ in range(4):
+                rig.t_ms[1] += 250
+                rig.now += 0.25
+                rig.position(1)
+                rig.core.tick(rig.now)
+        sent = len(rig.out.sent)
+        t = (arrived_ms if taken == "before" else rig.t_ms[1]) / 1000
+        x, y = vs.belief_at(t)
+        rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=math.atan2(1 - y, -x), frame="world",
+                                                   sigma=0.1).to_bytes(), rig.now)
+        rig.core.tick(rig.now)
+        assert vs.bearings_used == used + 1 and c["bearing.accepted"] == used + 1   # kept, whoever had it
+        with Journal(rig.config.journal) as j:
+            completes = [e.payload["completes_step"] for e in j.events(("bearing",))][-1]
+        assert completes == (taken == "before") and vs.steps == steps + (taken == "before")
+        assert vs.phase == ("idle" if taken == "before" else "awaiting-bearing"), vs.phase
+        assert rig.out.sent[sent:] == []   # nothing to the operator's vehicle
+        assert rig.core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
+        assert (vs.phase, vs.target, vs.steps) == ("idle", None, steps + (taken == "before"))   # the step given up
+        _heard(rig, 1, MANUAL, True, seconds=1.0)   # its clock goes on: GUIDED asked
+        assert SET_GUIDED in _modes_sent(rig, 1)[-1:]
+        _heard(rig, 1, GUIDED, True, seconds=1.0)   # its GUIDED shows: planned from where it is
+        assert vs.phase == "moving" and vs.steps == steps + (taken == "before"), (vs.phase, vs.control_reason)
+        step = rig.core.mission_model.step
+        assert math.dist(vs.target, rig.pos[1]) == pytest.approx(step, abs=1e-5)
+    finally:
+        rig.journal.close()
 
 
 def test_resume_with_a_vehicle_hands_back_that_vehicle_alone(tmp_path):
