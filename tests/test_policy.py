@@ -149,6 +149,31 @@ def test_the_adaptive_approach_plans_on_the_range_floor_when_the_estimate_is_nea
         assert know.range_floor == expected
 
 
+def test_knowledge_moved_since_the_pose_is_scored_from_there():
+    """``moved`` (the service's: a drive since the estimator's latest pose) shifts the point
+    the step is scored from, and the range floor's, by that much; the pose's heading and the
+    rest stay; a moved that is not a finite (dx, dy) is refused."""
+    from robustloc.graphs.estimator import GraphEstimator
+
+    class Floored(GraphEstimator):
+        def range_floor(self, position):
+            return 7.0 - float(np.hypot(*np.asarray(position)[:2]))
+
+    est = Floored()
+    est.add_vehicle(1, (0.0, 0.0, 0.3))
+    est.add_bearing(1, 1.5)
+    snap = est.update()
+    kw = dict(step=0.01, motion=MotionNoise(), bearing_std=PAPER.bearing_std, steps_left=10)
+    at = knowledge_from_estimator(est, snap, 1, "adaptive-d", **kw)
+    there = knowledge_from_estimator(est, snap, 1, "adaptive-d", moved=(3.0, 4.0), **kw)
+    assert there.current == pytest.approx(at.current + np.array([3.0, 4.0]), abs=1e-12)
+    assert (there.heading, there.range_floor, at.range_floor) == (at.heading, pytest.approx(2.0), pytest.approx(7.0))
+    assert np.array_equal(there.positions, at.positions) and np.array_equal(there.azimuths, at.azimuths)
+    for bad in ((1.0,), (math.nan, 0.0), (1.0, 2.0, 3.0)):
+        with pytest.raises(InputError, match="moved"):
+            knowledge_from_estimator(est, snap, 1, "adaptive-d", moved=bad, **kw)
+
+
 def test_a_planned_decision_carries_the_planners_scored_grid():
     """The decision exposes the grid and the scores the planner computed (no other work):
     the chosen heading is the grid's best where nothing else decides (unguarded, no
