@@ -26,7 +26,10 @@ failsafe of a ready vehicle that the service did not command puts that vehicle i
 silence, once its clock shows it was no reboot, :attr:`VehicleState.boot_like`; nothing is
 sent meanwhile): journaled, counted, shown on ``service/mission`` and ``service/health``;
 from then on the service sends it nothing (no mode, no arm, no
-target) until ``{"command": "resume", "vehicle": N}``. The one configured exception,
+target) until ``{"command": "resume", "vehicle": N}``, and what the operator does with it is
+no step of the service's: no arrival is seen, a bearing taken meanwhile is kept as any
+bearing but completes no step, and the resume gives up the step it was on and plans the
+next from where the vehicle is (:meth:`VehicleState.handed_back`). The one configured exception,
 ``auto_resume_after_own_failsafe``, applies only to a failsafe's mode (FAILSAFE_MODES, still
 armed) seen when the service's link to the vehicle comes back (its heartbeat was lost, or
 the service restarted): the failsafe was then most likely the service's own link's. Across
@@ -222,6 +225,9 @@ class VehicleState:
     phase: Phase = Phase.IDLE
     control: Control = Control.SERVICE
     control_reason: str = ""
+    #: vehicle clock s of its newest sample when its operator took it (None: the service's, or
+    #: taken before a restart): a bearing taken by then can still complete the service's step
+    operator_since: float | None = None
     hb_wall: float | None = None     # clock s the worker took its autopilot's last heartbeat
     #: clock s that heartbeat arrived (the transport's stamp; when it was taken where nothing stamps it)
     hb_heard: float | None = None
@@ -256,7 +262,9 @@ class VehicleState:
     arrival_wall: float = 0.0
     ready_wall: float = 0.0          # wall when the link last became ready
     commanded: bool = False          # the service has had it ready (GUIDED, armed) since it started
-    back_wall: float | None = None   # wall when its heartbeat last came back after a loss (or a restart of ours)
+    #: clock s the heartbeat that last brought it back after a loss (or a restart of ours)
+    #: arrived (the transport's stamp): its own failsafe's window counts from there
+    back_wall: float | None = None
     back_after_restart: bool = False  # ... and that was the service's restart, not a lost link
     #: (mode, armed) the journal says the service last left the vehicle in (GUIDED, armed once
     #: it was ready), set by a restart and judged against by its first heartbeat; None when the
@@ -299,8 +307,8 @@ class VehicleState:
     #: sent first would overwrite unseen; None: no wait (also once the vehicle leaves GUIDED/armed
     #: or is its operator's: its next GUIDED is judged by that mode change)
     report_gate: float | None = None
-    #: wall s of the vehicle's latest reported destination (POSITION_TARGET_*), None: none since
-    #: the service heard it (its SRn_EXT_STAT may be 0)
+    #: clock s the vehicle's latest reported destination (POSITION_TARGET_*) arrived, None: none
+    #: since the service heard it (its SRn_EXT_STAT may be 0); against :attr:`back_wall`
     report_wall: float | None = None
     #: the vehicle had reported a destination before the outage the gate waits after: it streams
     #: them, so none at all once it is back means it has none (its GUIDED was entered again)
@@ -369,8 +377,24 @@ class VehicleState:
         k = self.pose_at(t)
         if k + 1 < len(self.pose_times) and self.pose_times[k + 1] - t < t - self.pose_times[k]:
             k += 1
-        old = len(self.pose_times) - len(self.pose_beliefs)
-        return k, (self.pose_beliefs[k - old] if k >= old else None)
+        return k, self.pose_belief(k)
+
+    def pose_belief(self, k: int) -> tuple[float, float] | None:
+        """Believed (x, y) of pose ``k`` (None for one older than the newest HOT_ROWS, or none)."""
+        n = 0 if self.pose_times is None else len(self.pose_times)
+        old = n - len(self.pose_beliefs)
+        return self.pose_beliefs[k - old] if old <= k < n else None
+
+    def moved_since_pose(self, k: int, least: float) -> tuple[float, float] | None:
+        """(dx, dy) m from pose ``k``'s belief to the newest telemetry sample: how far its own
+        odometry says the vehicle drove since that pose (an operator's drive, a move whose
+        bearing never came); None when no farther than ``least`` m (it is at that pose), or
+        without telemetry or that pose's belief."""
+        at = self.pose_belief(k)
+        if at is None or not self.telemetry:
+            return None
+        d = (self.telemetry[-1][1] - at[0], self.telemetry[-1][2] - at[1])
+        return d if math.hypot(*d) > least else None
 
     def pose_at(self, t: float) -> int:
         """Index of the newest pose at or before vehicle time ``t`` (1 ns; 0 before the first).
@@ -404,12 +428,23 @@ class VehicleState:
 
     def handed_back(self) -> None:
         """Its operator hands it back (a resume, live or read back from the journal): the
-        service's again, its moves without a bearing counted from 0, and a move it was on
-        given up: that target was planned from where the vehicle was when the operator took
-        it, not from where the operator left it, so the service plans afresh from there."""
+        service's again, its moves without a bearing counted from 0, and a step it was on
+        given up (driving to its target, or arrived and awaiting its bearing): that target
+        was planned from where the vehicle was when the operator took it, and the vehicle is
+        where the operator left it, so the service plans afresh from there."""
         self.control, self.control_reason, self.blind_moves = Control.SERVICE, "", 0
-        if self.phase == Phase.MOVING:
-            self.phase, self.target, self.plan_time = Phase.IDLE, None, None
+        self.operator_since = None
+        if self.phase in (Phase.MOVING, Phase.AWAITING_BEARING):
+            self.phase, self.target, self.plan_time, self.arrival_time = Phase.IDLE, None, None, None
+
+    def completes_step(self, t: float) -> bool:
+        """A bearing taken at vehicle time ``t`` s completes its step: it arrived and awaits
+        one, ``t`` is at or after the arrival, and the service had the vehicle when it was
+        taken (one its operator had by then is kept as any bearing: the operator may have
+        driven it off the target, and the step is given up at the hand-back)."""
+        if self.phase != Phase.AWAITING_BEARING or self.arrival_time is None or t < self.arrival_time - 1e-6:
+            return False
+        return self.control == Control.SERVICE or (self.operator_since is not None and t <= self.operator_since + 1e-6)
 
     def starved(self, limit: int) -> bool:
         """Its next move would be one more than ``limit`` in a row without a new bearing."""
@@ -633,7 +668,7 @@ class VehicleControl:
                     vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
                 self.reject("mavlink", f"vehicle {vehicle} refused command {tm.command}: result {tm.result}")
         elif isinstance(tm, ReportedTarget):
-            self._on_reported_target(vs, tm, now)
+            self._on_reported_target(vs, tm, now, arrived)
         elif isinstance(tm, MissionRequest):
             if tm.target_system in vs.mission_requests or len(vs.mission_requests) < MAX_OTHER_SYSTEMS:
                 vs.mission_requests[tm.target_system] = arrived
@@ -730,7 +765,7 @@ class VehicleControl:
             return
         self._taken_by_station(vs, f"system {ack.target_system} gave it a guided waypoint (MISSION_ACK accepted)")
 
-    def _on_reported_target(self, vs: VehicleState, rt: ReportedTarget, now: float) -> None:
+    def _on_reported_target(self, vs: VehicleState, rt: ReportedTarget, now: float, arrived: float) -> None:
         """The destination the vehicle reports in GUIDED (ArduPilot Rover streams
         POSITION_TARGET_GLOBAL_INT in its extended-status group): one the service did not
         send is an operator's "fly to here" over a link the service does not hear
@@ -739,10 +774,11 @@ class VehicleControl:
         previous one until the next is taken, and before a report has shown one of them
         (at the start, after a resume) whatever the vehicle had, for ``heartbeat_timeout`` s
         after the first was sent. Judged only while the service drives it in GUIDED and has
-        sent it a target; a geodetic report waits for the vehicle's EKF origin."""
+        sent it a target; a geodetic report waits for the vehicle's EKF origin. ``arrived``: clock s
+        the report arrived (:attr:`VehicleState.report_wall`)."""
         if not self.config.target_reports:
             return
-        vs.report_wall = now
+        vs.report_wall = arrived
         if not self._watching(vs) or vs.mode != GUIDED or not vs.own_targets:
             return
         if rt.geodetic:
@@ -974,7 +1010,7 @@ class VehicleControl:
             vs.clock_checked = not (vs.telemetry or vs.pose_times)
             vs.link = Link.CONFIGURING
             if back or restored:   # the service's link to it was down: lost, or the service was
-                vs.back_wall, vs.back_after_restart = now, restored
+                vs.back_wall, vs.back_after_restart = arrived, restored
                 if self.config.target_reports and vs.own_targets and guided and vs.control == Control.SERVICE:
                     # its destination may be an operator's now: seen before any target is sent
                     vs.report_gate = now + self.config.heartbeat_timeout
@@ -1001,8 +1037,10 @@ class VehicleControl:
             # Seen just after the link came back, or on the service's restart (heartbeats of
             # the outage arrive first), a failsafe's mode, still armed, is most likely the
             # vehicle's failsafe for the service's own lost link (FAILSAFE_MODES); a disarm or
-            # a pilot's mode never is
-            back = vs.back_wall is not None and now - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
+            # a pilot's mode never is. "Just after" is between the two heartbeats' arrivals: a
+            # worker that stalled, then took what queued meanwhile, does not bring a later
+            # mode change (an operator's HOLD) into the window
+            back = vs.back_wall is not None and arrived - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
             own = back and vs.armed and vs.mode in FAILSAFE_MODES
             if not (own and self.config.auto_resume_after_own_failsafe):
                 where = ("" if not back else " while the service was down" if vs.back_after_restart
@@ -1093,8 +1131,9 @@ class VehicleControl:
 
     def _check_arrival(self, vs: VehicleState, now: float) -> None:
         """A moving vehicle whose newest telemetry sample is within ``arrival_tolerance`` of its
-        target has arrived: it awaits the bearing that completes its step."""
-        if vs.phase != Phase.MOVING or vs.target is None or not vs.telemetry:
+        target has arrived: it awaits the bearing that completes its step. Only while the
+        service drives it: an operator who drives it there made no step of the service's."""
+        if vs.phase != Phase.MOVING or vs.target is None or not vs.telemetry or vs.control != Control.SERVICE:
             return
         t, x, y = vs.telemetry[-1]
         if math.hypot(x - vs.target[0], y - vs.target[1]) <= self._tolerance():
@@ -1486,7 +1525,7 @@ class VehicleControl:
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason},
                             vehicle=vs.vehicle)
         vs.report_gate = None
-        vs.control, vs.control_reason = Control.OPERATOR, reason
+        vs.control, vs.control_reason, vs.operator_since = Control.OPERATOR, reason, vs.newest_time
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
         self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "
