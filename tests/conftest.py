@@ -270,6 +270,46 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--nightly", action="store_true", default=False,
                      help="longer fuzz and soak runs (same as ROBUSTLOC_NIGHTLY=1)")
+    parser.addoption("--cpu-durations", type=int, default=None, metavar="N",
+                     help="list the N tests of most CPU time (setup + call + teardown, this process and "
+                          "the children it waited for) and each file's total; 0: every file, no tests")
+
+
+_CPU: dict[str, float] = {}
+
+
+def _cpu_now() -> float:
+    """CPU s of this process (all threads) and of the children it has waited for."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    if item.config.getoption("--cpu-durations") is None:
+        yield
+        return
+    start = _cpu_now()
+    yield
+    _CPU[item.nodeid] = _CPU.get(item.nodeid, 0.0) + _cpu_now() - start
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    n = config.getoption("--cpu-durations")
+    if n is None or not _CPU:
+        return
+    write = terminalreporter.write_line
+    files: dict[str, list[float]] = {}
+    for nodeid, cpu in _CPU.items():
+        files.setdefault(nodeid.split("::")[0], []).append(cpu)
+    terminalreporter.section("CPU s per file (setup + call + teardown)")
+    for path, cpus in sorted(files.items(), key=lambda kv: -sum(kv[1])):
+        write(f"{sum(cpus):8.2f} s  {len(cpus):4d} tests  {path}")
+    write(f"{sum(_CPU.values()):8.2f} s  {len(_CPU):4d} tests  in all")
+    if n:
+        terminalreporter.section(f"the {n} tests of most CPU")
+        for nodeid, cpu in sorted(_CPU.items(), key=lambda kv: -kv[1])[:n]:
+            write(f"{cpu:8.2f} s  {nodeid}")
 
 
 @pytest.fixture

@@ -13,6 +13,7 @@ from robustloc.graphs.criteria import (
     FAMILIES,
     NAMES,
     check_criterion_names,
+    parse_criterion,
     covariance_criteria,
     covariance_factor_criteria,
     singular_value_criteria,
@@ -25,40 +26,55 @@ from robustloc.graphs.planner import (
     SIGMA_KAPPA,
     PlannerState,
     PlanResult,
+    candidate_headings,
     plan_with_scorer,
     scorer_for,
 )
 
 
-def reference_scores(state: PlannerState, family: str, headings, names=NAMES) -> dict[str, np.ndarray]:
-    """Reference path: rebuild the full matrices per candidate (SVD, pinv, inverses). Slow."""
+def reference_scores(state: PlannerState, family: str, headings, names=NAMES,
+                     stacked: bool = False) -> dict[str, np.ndarray]:
+    """Reference path: rebuild the full matrices per candidate (SVD, pinv, inverses). Slow.
+
+    ``stacked``: the same matrices, one per candidate, their criteria taken in one call over
+    the stack (the criteria functions take ``(..., n, p)``) instead of one call a candidate:
+    the same values to rounding, several times faster (the tests that plan through it on
+    hundreds of states); benchmarks/planner.py times the plain path."""
     if family not in FAMILIES:
         raise InputError(f"unknown criterion family {family!r}")
     names = check_criterion_names(names)
     alpha = np.asarray(headings, dtype=float).reshape(-1)
-    out = {name: np.empty(alpha.shape) for name in ("d", "cond", "e", "a")}
-    for i, a in enumerate(alpha):
+    if family == "posterior" and state.joint_cov is None:
+        raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
+    matrices = []
+    for a in alpha:
         u_next = state.current + state.step * np.array([math.cos(a), math.sin(a)])
         m_next = azimuth(state.source, u_next)
         if family == "identification":
-            jx = identification_row(np.append(state.azimuths, m_next))
-            crit = singular_value_criteria(jx)
+            matrices.append(identification_row(np.append(state.azimuths, m_next)))
         elif family == "uncertainty":
             q_next = state.motion.step_covariance(a, state.step)
             qs = np.concatenate([state.step_covs, q_next[None]], axis=0)
-            umat = uncertainty_matrix(state.source, np.vstack([state.positions, u_next]),
-                                      np.append(state.azimuths, m_next), state.motion,
-                                      state.bearing_std, state.model_sigma, step_covs=qs)
-            crit = covariance_factor_criteria(umat)
+            matrices.append(uncertainty_matrix(state.source, np.vstack([state.positions, u_next]),
+                                               np.append(state.azimuths, m_next), state.motion,
+                                               state.bearing_std, state.model_sigma, step_covs=qs))
         else:
-            if state.joint_cov is None:
-                raise InputError("the posterior family needs PlannerState.joint_cov (4x4 of u_K, s)")
             p_pred = state.joint_cov.copy()
             p_pred[:2, :2] += state.motion.step_covariance(a, state.step)
             g = azimuth_gradient(state.source, u_next)
             h = np.concatenate([-g, g])[None, :]
             info = np.linalg.inv(p_pred) + h.T @ h / state.bearing_std ** 2
-            crit = covariance_criteria(np.linalg.inv(info)[2:, 2:])
+            matrices.append(np.linalg.inv(info)[2:, 2:])
+    criteria = {"identification": singular_value_criteria, "uncertainty": covariance_factor_criteria,
+                "posterior": covariance_criteria}[family]
+    if not matrices:
+        return {n: np.empty(0) for n in names}
+    if stacked:
+        crit = criteria(np.stack(matrices))
+        return {n: np.asarray(crit[n], dtype=float).reshape(alpha.shape) for n in names}
+    out = {name: np.empty(alpha.shape) for name in ("d", "cond", "e", "a")}
+    for i, matrix in enumerate(matrices):
+        crit = criteria(matrix)
         for name in out:
             out[name][i] = crit[name]
     return {n: out[n] for n in names}
@@ -170,8 +186,25 @@ def expected_scores_reference(state: PlannerState, headings, horizon: int, names
 
 def plan_heading_reference(state: PlannerState, criterion="uncertainty-d", candidates: int = 360,
                            refine: bool = False, guard: TrapGuard | None = None, horizon: int = 1,
-                           expectation: bool = False) -> PlanResult:
-    """Same as :func:`plan_heading` but scored by :func:`reference_scores` (slow, for tests)."""
+                           expectation: bool = False, stacked: bool = False, grid_scores=None) -> PlanResult:
+    """Same as :func:`plan_heading` but scored by :func:`reference_scores` (slow, for tests).
+
+    ``stacked``: :func:`reference_scores`' stacked criteria (the same values to rounding);
+    ``grid_scores``: the reference's scores ({name: (candidates,)}) of the candidate grid in
+    the criterion's family, already computed, for several criteria planned on one state
+    (other grids and families are scored afresh)."""
     ahead = expected_scores_reference if expectation else lookahead_scores_reference
-    return plan_with_scorer(state, criterion, candidates, refine, guard,
-                 scorer_for(reference_scores, horizon, ahead), horizon, expectation)
+
+    def base(st, family, headings, names=NAMES):
+        return reference_scores(st, family, headings, names, stacked=stacked)
+
+    scorer = scorer_for(base, horizon, ahead)
+    if grid_scores is not None:
+        grid, fresh, family_of = candidate_headings(candidates), scorer, parse_criterion(criterion).family
+
+        def scorer(st, family, headings, names=NAMES):
+            if st is state and family == family_of and np.array_equal(headings, grid):
+                return {n: grid_scores[n] for n in names}
+            return fresh(st, family, headings, names)
+
+    return plan_with_scorer(state, criterion, candidates, refine, guard, scorer, horizon, expectation)

@@ -112,7 +112,7 @@ def test_decision_equals_reference_on_200_random_states():
         state = random_state(rng)
         crit = crits[i % len(crits)]
         fast = plan_heading(state, crit, candidates=360, refine=True, guard=TrapGuard())
-        ref = plan_heading_reference(state, crit, candidates=360, refine=True, guard=TrapGuard())
+        ref = plan_heading_reference(state, crit, candidates=360, refine=True, guard=TrapGuard(), stacked=True)
         assert fast.criterion == ref.criterion and fast.guard_info["allowed"] == ref.guard_info["allowed"]
         if fast.heading != ref.heading:
             again = reference_scores(state, fast.criterion.family, [fast.heading, ref.heading])[fast.criterion.name]
@@ -393,16 +393,16 @@ def test_expected_fast_matches_batch_reference(seed):
     information matrix of the leg inverted whole per candidate and point (reference)."""
     rng = np.random.default_rng(2000 + seed)
     state = _expected_state(rng)
-    h = np.linspace(-np.pi, np.pi, 25)
+    h = candidate_headings(48)
     horizon = int(rng.integers(1, 25))
     fast, ref = expected_scores(state, h, horizon), expected_scores_reference(state, h, horizon)
     for name in NAMES:
         np.testing.assert_allclose(fast[name], ref[name], rtol=1e-7, atol=0, err_msg=name)
-    for crit in ("posterior-d", "posterior-a"):
+    for crit in ("posterior-d", "posterior-a"):     # planned on the grid the reference has just scored
         p1 = plan_heading(state, crit, candidates=48, refine=False, guard=TrapGuard.off(), horizon=horizon,
                           expectation=True)
         p2 = plan_heading_reference(state, crit, candidates=48, refine=False, guard=TrapGuard.off(),
-                                    horizon=horizon, expectation=True)
+                                    horizon=horizon, expectation=True, grid_scores=ref)
         if p1.heading != p2.heading:          # only for a tie within the reference's rounding
             i, j = (int(np.flatnonzero(p1.headings == x)[0]) for x in (p1.heading, p2.heading))
             assert abs(p2.scores[i] - p2.scores[j]) <= 1e-7 * abs(p2.scores[j])
