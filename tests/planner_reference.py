@@ -134,54 +134,57 @@ def expectation_hypotheses_reference(state: PlannerState):
 
 def expected_scores_reference(state: PlannerState, headings, horizon: int, names=NAMES,
                               block: int = 1) -> dict[str, np.ndarray]:
-    """:func:`expected_scores` rebuilt per candidate and hypothesis in batch form: the
+    """:func:`expected_scores` rebuilt in batch form for every candidate and hypothesis: the
     information matrix of (u_K, s, u_{K+1}, ..., u_{K+H}) -- the hypothesis' prior inverted,
     H odometry factors ``u_{K+k} - u_{K+k-1} ~ N(r e_alpha, Q(alpha))`` and H bearing
     factors linearised at the hypothesised relative positions, each with its variance
     sigma_m^2 + tr(H E H E) / 2 at the E of the information so far -- inverted whole (tests).
     ``block``: each factor pair is a block of that many steps (odometry ``N(b r e_alpha, b Q)``,
     the sum of b steps) and bearings at its end (variance ``sigma_m^2 / b + tr(H E H E) / 2``,
-    the mean of b bearings sharing one geometry). Needs motion noise with both bounds > 0."""
+    the mean of b bearings sharing one geometry). Needs motion noise with both bounds > 0.
+    The matrices of all candidates x hypotheses are held as one stack (axes 0 and 1), each
+    factor added to and each inverse taken of every matrix of the stack at once."""
     points, weights, priors = expectation_hypotheses_reference(state)
+    alpha = np.asarray(headings, dtype=float).reshape(-1)
     n = 4 + 2 * horizon
 
     def pose(k):                      # columns of u_{K+k} in the batch state
         return slice(0, 2) if k == 0 else slice(4 + 2 * (k - 1), 4 + 2 * k)
 
-    out: dict[str, list] = {name: [] for name in ("d", "cond", "e", "a")}
-    for alpha in np.asarray(headings, dtype=float):
-        e_a = np.array([math.cos(alpha), math.sin(alpha)])
-        q_inv = np.linalg.inv(block * state.motion.step_covariance(alpha, state.step))
-        total = {name: 0.0 for name in out}
-        for d_j, w_j, prior in zip(points, weights, priors):
-            info = np.zeros((n, n))
-            info[:4, :4] = np.linalg.inv(prior)
-            for k in range(1, horizon + 1):
-                a = np.zeros((2, n))
-                a[:, pose(k - 1)] = -np.eye(2)
-                a[:, pose(k)] = np.eye(2)
-                info += a.T @ q_inv @ a
-                d = d_j - k * block * state.step * e_a
-                g = azimuth_gradient(d, np.zeros(2))
-                h = np.zeros(n)
-                h[pose(k)] = -g
-                h[2:4] = g
-                # second-order term: E = cov(s - u_{K+k}) of the factors so far, H the Hessian
-                m = 4 + 2 * k                 # the variables so far (the later ones are unconstrained)
-                t = np.zeros((2, m))
-                t[:, 2:4] = np.eye(2)
-                t[:, pose(k)] = -np.eye(2)
-                rel = t @ np.linalg.inv(info[:m, :m]) @ t.T
-                rho2 = float(d @ d)
-                hess = np.array([[2 * d[0] * d[1], d[1] ** 2 - d[0] ** 2],
-                                 [d[1] ** 2 - d[0] ** 2, -2 * d[0] * d[1]]]) / rho2**2
-                var = state.bearing_std**2 / block + 0.5 * np.trace(hess @ rel @ hess @ rel)
-                info += np.outer(h, h) / var
-            for name, v in covariance_criteria(np.linalg.inv(info)[2:4, 2:4]).items():
-                total[name] += w_j * float(v)
-        for name, value in total.items():
-            out[name].append(value)
-    return {name: np.array(out[name]) for name in names}
+    e_a = np.stack([np.cos(alpha), np.sin(alpha)], axis=-1)                       # (A, 2)
+    q_inv = np.linalg.inv(block * state.motion.step_covariance(alpha, state.step))  # (A, 2, 2)
+    info = np.zeros((alpha.size, len(points), n, n))
+    info[:, :, :4, :4] = np.linalg.inv(np.array(priors))
+    for k in range(1, horizon + 1):
+        before, now = pose(k - 1), pose(k)
+        for rows, cols, sign in ((before, before, 1.0), (now, now, 1.0), (before, now, -1.0), (now, before, -1.0)):
+            info[:, :, rows, cols] += sign * q_inv[:, None]     # a^T Q^-1 a, a = [-I at u_{K+k-1}, I at u_{K+k}]
+        d = np.array(points)[None, :, :] - k * block * state.step * e_a[:, None, :]    # (A, J, 2)
+        g = azimuth_gradient(d, np.zeros(2))
+        h = np.zeros(info.shape[:3])
+        h[..., now] = -g
+        h[..., 2:4] = g
+        # second-order term: E = cov(s - u_{K+k}) of the factors so far, H the Hessian
+        m = 4 + 2 * k                 # the variables so far (the later ones are unconstrained)
+        t = np.zeros((2, m))
+        t[:, 2:4] = np.eye(2)
+        t[:, now] = -np.eye(2)
+        rel = t @ np.linalg.solve(info[:, :, :m, :m], np.broadcast_to(t.T, info.shape[:2] + t.T.shape))
+        rho2 = np.sum(d * d, axis=-1)
+        off = d[..., 1] ** 2 - d[..., 0] ** 2
+        hess = np.stack([np.stack([2 * d[..., 0] * d[..., 1], off], -1),
+                         np.stack([off, -2 * d[..., 0] * d[..., 1]], -1)], -2) / (rho2**2)[..., None, None]
+        prod = hess @ rel
+        var = state.bearing_std**2 / block + 0.5 * np.trace(prod @ prod, axis1=-2, axis2=-1)
+        info += h[..., :, None] * h[..., None, :] / var[..., None, None]
+    crit = covariance_criteria(np.linalg.inv(info)[:, :, 2:4, 2:4])
+    out = {}
+    for name in names:
+        total = np.zeros(alpha.size)
+        for j, w_j in enumerate(weights):
+            total = total + w_j * crit[name][:, j]
+        out[name] = total
+    return out
 
 
 def plan_heading_reference(state: PlannerState, criterion="uncertainty-d", candidates: int = 360,
