@@ -8,6 +8,8 @@
   (``.a`` listens, ``.b`` connects, ``.endpoint`` is the locator).
 - ``zenoh_session`` fixture: one in-process session with no endpoints.
 - ``--nightly`` (or ``ROBUSTLOC_NIGHTLY=1``): longer fuzz and soak runs; ``nightly`` fixture.
+- ``--cpu-durations=N``: the N tests of most CPU (this process and its waited-for children)
+  and each file's total, for one worker (docs/testing.md).
 - the order files are handed to pytest-xdist's workers (``--dist loadfile`` with
   ``--no-loadscope-reorder``, as ``make test`` runs): FIRST, then most tests first.
 - ``tmpfs(path, size)``: a real tmpfs mounted at ``path`` (a small or full disk); skips where

@@ -4,6 +4,7 @@ Runs are simulated with the grid benchmark's own driver (benchmarks/estimator_gr
 circle at the initial range, commanded odometry, noisy truth), seeded, CI-sized.
 """
 
+import functools
 import importlib.util
 import math
 import sys
@@ -45,7 +46,7 @@ def test_incremental_matches_the_batch_optimum(name, per_run):
     src = case.distance * np.array([math.cos(math.radians(case.direction)), math.sin(math.radians(case.direction))])
     errs, berrs, gaps = [], [], []
     for seed in range(12):
-        est = _estimator_after(case, seed)
+        est = _final_estimator(name, seed)
         ref = batch_optimum(est)
         s = est.source_estimate()
         errs.append(np.linalg.norm(s - src))
@@ -70,6 +71,14 @@ def _estimator_after(case, seed, config=None):
     finally:
         E.GraphEstimator.__init__ = real
     return holder["est"]
+
+
+@functools.lru_cache(maxsize=None)
+def _final_estimator(name: str, seed: int):
+    """``_estimator_after(grid.CASES[name], seed)``, simulated once for the module, for the
+    tests that only read it: test_far_source_enters_without_short_range_bias reads six of
+    the far case's runs that test_incremental_matches_the_batch_optimum reads too."""
+    return _estimator_after(grid.CASES[name], seed)
 
 
 @pytest.mark.parametrize("name,n", [("gaussian", 48), ("odometry-50x", 40)])
@@ -218,9 +227,8 @@ def test_short_window_matches_full_smoothing_when_odometry_dominates(scale):
 def test_far_source_enters_without_short_range_bias():
     """The users' far case: wherever the source enters, its range at entry is not the
     pseudo-linear estimate's short range (0.02-0.4 m for a source 5 m away)."""
-    case = grid.CASES["far-5x-paper"]
     for seed in range(6):
-        est = _estimator_after(case, seed)
+        est = _final_estimator("far-5x-paper", seed)
         assert est.observable
         rng = float(np.linalg.norm(est._source_prior[0]))
         assert rng > 1.5, rng
