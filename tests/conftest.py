@@ -8,8 +8,8 @@
   (``.a`` listens, ``.b`` connects, ``.endpoint`` is the locator).
 - ``zenoh_session`` fixture: one in-process session with no endpoints.
 - ``--nightly`` (or ``ROBUSTLOC_NIGHTLY=1``): longer fuzz and soak runs; ``nightly`` fixture.
-- ``--cpu-durations=N``: the N tests of most CPU (this process and its waited-for children)
-  and each file's total, for one worker (docs/testing.md).
+- ``--cpu-durations=N``: the N tests of most CPU (the process that ran each, its threads and
+  waited-for children; pytest-xdist's workers' too) and each file's total (docs/testing.md).
 - the order files are handed to pytest-xdist's workers (``--dist loadfile`` with
   ``--no-loadscope-reorder``, as ``make test`` runs): FIRST, then most tests first.
 - ``tmpfs(path, size)``: a real tmpfs mounted at ``path`` (a small or full disk); skips where
@@ -278,6 +278,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 _CPU: dict[str, float] = {}
+_CPU_KEY = pytest.StashKey[float]()
 
 
 def _cpu_now() -> float:
@@ -286,19 +287,38 @@ def _cpu_now() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
-@pytest.hookimpl(hookwrapper=True)
-def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+def _timed_phase(item: pytest.Item):
     if item.config.getoption("--cpu-durations") is None:
         yield
         return
     start = _cpu_now()
     yield
-    _CPU[item.nodeid] = _CPU.get(item.nodeid, 0.0) + _cpu_now() - start
+    item.stash[_CPU_KEY] = _cpu_now() - start
+
+
+pytest_runtest_setup = pytest.hookimpl(hookwrapper=True)(_timed_phase)
+pytest_runtest_call = pytest.hookimpl(hookwrapper=True)(_timed_phase)
+pytest_runtest_teardown = pytest.hookimpl(hookwrapper=True)(_timed_phase)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
+    outcome = yield
+    cpu = item.stash.get(_CPU_KEY, None)
+    if cpu is not None:          # on the report: it reaches pytest-xdist's controller too
+        outcome.get_result().user_properties.append(("cpu_s", cpu))
+        del item.stash[_CPU_KEY]
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    for key, value in report.user_properties:
+        if key == "cpu_s":
+            _CPU[report.nodeid] = _CPU.get(report.nodeid, 0.0) + value
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
     n = config.getoption("--cpu-durations")
-    if n is None or not _CPU:
+    if n is None or not _CPU or hasattr(config, "workerinput"):
         return
     write = terminalreporter.write_line
     files: dict[str, list[float]] = {}
