@@ -8,6 +8,8 @@
   (``.a`` listens, ``.b`` connects, ``.endpoint`` is the locator).
 - ``zenoh_session`` fixture: one in-process session with no endpoints.
 - ``--nightly`` (or ``ROBUSTLOC_NIGHTLY=1``): longer fuzz and soak runs; ``nightly`` fixture.
+- ``--cpu-durations=N``: the N tests of most CPU (the process that ran each, its threads and
+  waited-for children; pytest-xdist's workers' too) and each file's total (docs/testing.md).
 - the order files are handed to pytest-xdist's workers (``--dist loadfile`` with
   ``--no-loadscope-reorder``, as ``make test`` runs): FIRST, then most tests first.
 - ``tmpfs(path, size)``: a real tmpfs mounted at ``path`` (a small or full disk); skips where
@@ -270,6 +272,66 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--nightly", action="store_true", default=False,
                      help="longer fuzz and soak runs (same as ROBUSTLOC_NIGHTLY=1)")
+    parser.addoption("--cpu-durations", type=int, default=None, metavar="N",
+                     help="list the N tests of most CPU time (setup + call + teardown, this process and "
+                          "the children it waited for) and each file's total; 0: every file, no tests")
+
+
+_CPU: dict[str, float] = {}
+_CPU_KEY = pytest.StashKey[float]()
+
+
+def _cpu_now() -> float:
+    """CPU s of this process (all threads) and of the children it has waited for."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def _timed_phase(item: pytest.Item):
+    if item.config.getoption("--cpu-durations") is None:
+        yield
+        return
+    start = _cpu_now()
+    yield
+    item.stash[_CPU_KEY] = _cpu_now() - start
+
+
+pytest_runtest_setup = pytest.hookimpl(hookwrapper=True)(_timed_phase)
+pytest_runtest_call = pytest.hookimpl(hookwrapper=True)(_timed_phase)
+pytest_runtest_teardown = pytest.hookimpl(hookwrapper=True)(_timed_phase)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
+    outcome = yield
+    cpu = item.stash.get(_CPU_KEY, None)
+    if cpu is not None:          # on the report: it reaches pytest-xdist's controller too
+        outcome.get_result().user_properties.append(("cpu_s", cpu))
+        del item.stash[_CPU_KEY]
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    for key, value in report.user_properties:
+        if key == "cpu_s":
+            _CPU[report.nodeid] = _CPU.get(report.nodeid, 0.0) + value
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    n = config.getoption("--cpu-durations")
+    if n is None or not _CPU or hasattr(config, "workerinput"):
+        return
+    write = terminalreporter.write_line
+    files: dict[str, list[float]] = {}
+    for nodeid, cpu in _CPU.items():
+        files.setdefault(nodeid.split("::")[0], []).append(cpu)
+    terminalreporter.section("CPU s per file (setup + call + teardown)")
+    for path, cpus in sorted(files.items(), key=lambda kv: -sum(kv[1])):
+        write(f"{sum(cpus):8.2f} s  {len(cpus):4d} tests  {path}")
+    write(f"{sum(_CPU.values()):8.2f} s  {len(_CPU):4d} tests  in all")
+    if n:
+        terminalreporter.section(f"the {n} tests of most CPU")
+        for nodeid, cpu in sorted(_CPU.items(), key=lambda kv: -kv[1])[:n]:
+            write(f"{cpu:8.2f} s  {nodeid}")
 
 
 @pytest.fixture
