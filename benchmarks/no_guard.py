@@ -7,7 +7,7 @@ Reads ``runs.csv`` of one or more comparison directories of the same scenario an
 noise in both, so runs pair across directories; a rule the guard binds is named
 ``<name> (no guard)`` in a ``--no-guard`` directory). Per strategy, at the last step:
 
-- paired ratio to the baseline's final error: median, with a percentile-bootstrap 95 % CI;
+- paired ratio to the baseline's final error: median, with its order-statistic 95 % CI (``stats.median_ci``, as the comparison's);
 - win rate (final error below the baseline's in the same run) with the exact two-sided
   sign-test p-value (ties left out);
 - divergent runs (final error > 0.5 x initial range, or no estimate) with the exact
@@ -34,7 +34,7 @@ import numpy as np
 
 from robustloc.errors import RobustlocError
 from robustloc.graphs.policy import UNGUARDED_FAMILIES, parse_rule
-from robustloc.sim.report import bootstrap_ci
+from robustloc.sim.stats import median_ci
 from robustloc.sim.scenarios import load_scenario
 
 CHI2_2_99 = 9.210340371976184      # 99 % quantile of chi^2 with 2 dof
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
         n = v["error"].size
         err = np.where(np.isfinite(v["error"]), v["error"], np.inf)
         ratio = err / base["error"]
-        lo, hi = bootstrap_ci(ratio, np.median, rng)
+        lo, hi = median_ci(ratio, rng)
         wins, ties = int(np.sum(err < base["error"])), int(np.sum(err == base["error"]))
         div = int(np.sum(~np.isfinite(v["error"]) | (v["error"] > 0.5 * v["range0"])))
         near = v["closest"] < STANDOFF_STEPS * step

@@ -497,7 +497,7 @@ def register(subparsers) -> None:
         "compare", help="Monte Carlo comparison of design criteria (paper Fig. 1)",
         description=("Monte Carlo comparison of the decision rules on one scenario (Massein et al. 2016, "
                      "§3.3, Fig. 1): every strategy drives the same simulated noise in run i, and each is "
-                     "compared run by run with a baseline (paired error ratio with a bootstrap 95 % CI, "
+                     "compared run by run with a baseline (paired error ratio with an order-statistic 95 % CI, "
                      "win rate, Wilcoxon signed-rank test with Holm's adjustment across strategies). "
                      "Writes runs.csv, summary.json, summary.md and the figures to --out."))
     p.add_argument("--scenario", default=None,

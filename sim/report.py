@@ -5,8 +5,10 @@ headings in rad):
 
 - :func:`summarise` -> the ``summary.json`` dict: per strategy, median / mean /
   95th-percentile error at three checkpoints (steps/3, 2 steps/3, steps: 40, 80, 120 by
-  default) with 95 % confidence intervals (a median's the order-statistic one,
-  :func:`robustloc.sim.stats.median_ci`; a mean's and a 95th percentile's the bootstrap), ``divergent_runs`` (final error > 0.5 x
+  default) with 95 % confidence intervals (a median's and a 95th percentile's the
+  order-statistic one, :func:`robustloc.sim.stats.quantile_ci`, null ends where the runs cannot
+  bound it, a 95th percentile's upper end below 72 runs; a mean's, the final distance's and
+  NEES's the studentized bootstrap, :func:`robustloc.sim.stats.mean_ci`), ``divergent_runs`` (final error > 0.5 x
   the initial range, i.e. 0.5 m in paper-2016, or no estimate), mean final distance to the
   source (a fleet's: each run's mean over its vehicles; its initial range is their mean), ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step with the
   known-position CRLB (runs.csv's ``crlb``) over the runs whose source is observable at the
@@ -46,8 +48,9 @@ import numpy as np
 from robustloc.graphs.planner import kernel_loaded
 from robustloc.graphs.records import model_floors
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
-from robustloc.sim.stats import (MIN_CI_RUNS, P95_CI_RUNS, bootstrap_ci, chi2_even_quantile, holm, min_runs_for_significance, nees_test,
-                                 median_ci, paired_comparison, steps_to_accuracy, verdict, worst_case_percentile)
+from robustloc.sim.stats import (MIN_CI_RUNS, chi2_even_quantile, holm, mean_ci, min_runs_for_significance,
+                                 nees_test, median_ci, min_runs_for_quantile_ends, paired_comparison, quantile_ci, steps_to_accuracy,
+                                 verdict, worst_case_percentile)
 from robustloc.sim.strategies import family
 
 CHI2_2_95 = chi2_even_quantile(0.95, 2)   # 95 % quantile of chi^2 with 2 dof, 5.99
@@ -69,6 +72,10 @@ ERROR_CLAIM_RULES = ("uncertainty-d", "paper-uncertainty-d")
 def checkpoints(steps: int) -> tuple[int, int, int]:
     """Report steps: (steps/3, 2 steps/3, steps) rounded; (40, 80, 120) for 120 steps."""
     return (max(1, round(steps / 3)), max(1, round(2 * steps / 3)), steps)
+
+
+#: the fewest runs of which the 95th percentile's CI has an upper end (72 at 95 %)
+P95_UPPER_RUNS = min_runs_for_quantile_ends(0.95)[1]
 
 
 def _p95(x, axis=None):
@@ -152,16 +159,16 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
             entry["median_error"][key] = _num(np.median(e_worst))
             entry["median_error_ci"][key] = [_num(v) for v in median_ci(e_worst, rng)]
             entry["mean_error"][key] = _num(np.mean(e_fin)) if e_fin.size else None
-            entry["mean_error_ci"][key] = [_num(v) for v in bootstrap_ci(e_fin, np.mean, rng)]
+            entry["mean_error_ci"][key] = [_num(v) for v in mean_ci(e_fin, rng)]
             entry["p95_error"][key] = _num(_p95(e_worst))
-            entry["p95_error_ci"][key] = [_num(v) for v in bootstrap_ci(e_worst, _p95, rng, min_n=P95_CI_RUNS)]
+            entry["p95_error_ci"][key] = [_num(v) for v in quantile_ci(e_worst, 0.95, rng)]
             entry["missing_estimates"][key] = int(missing.sum())
         last = err[:, -1]
         fin = np.isfinite(last)
         entry["divergent_runs"] = int(np.sum(~fin | (np.where(fin, last, 0.0) > threshold)))
         dist = d["distance"][:, -1, :].mean(axis=1)     # per run, the fleet's mean range
         entry["final_distance"] = _num(np.mean(dist))
-        entry["final_distance_ci"] = [_num(v) for v in bootstrap_ci(dist, np.mean, rng)]
+        entry["final_distance_ci"] = [_num(v) for v in mean_ci(dist, rng)]
         entry["final_distance_ratio"] = _num(np.mean(dist) / initial_range)
         # RMSE against a bound only over the runs observable at the last step: before that the
         # estimate is a placeholder, not an estimator's output the bound could be about
@@ -181,7 +188,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         nees = d["nees"][:, -1]
         nf = nees[np.isfinite(nees)]
         entry["nees"] = _num(np.mean(nf)) if nf.size else None
-        entry["nees_ci"] = [_num(v) for v in bootstrap_ci(nf, np.mean, rng)]
+        entry["nees_ci"] = [_num(v) for v in mean_ci(nf, rng)]
         entry["nees_inside_95"] = _num(np.mean(nf <= CHI2_2_95)) if nf.size else None
         test = nees_test(nees, alpha=ALPHA)
         entry["nees_test"] = {"n": test["n"], "missing": test["missing"], "band": [_num(v) for v in test["band"]],
@@ -529,7 +536,13 @@ def _f(v, nd=4):
 
 
 def _ci(v, ci, nd=4):
-    return f"{_f(v, nd)} [{_f(ci[0], nd)}, {_f(ci[1], nd)}]"
+    """A value and its CI: [–, –] when there is none (both ends null), and an end the runs
+    cannot bound (null beside a finite end in summary.json: an infinite end, a 95th
+    percentile's upper one from fewer than 72 runs, or runs without an estimate) as ∞ / −∞."""
+    lo, hi = ci
+    if (lo is None) != (hi is None):
+        return f"{_f(v, nd)} [{'−∞' if lo is None else _f(lo, nd)}, {'∞' if hi is None else _f(hi, nd)}]"
+    return f"{_f(v, nd)} [{_f(lo, nd)}, {_f(hi, nd)}]"
 
 
 def metre_decimals(scale: float) -> int:
@@ -682,9 +695,13 @@ def markdown(summary: dict, command: str) -> str:
               f"{summary['machine']} (1-min load average {summary['load_average_1min_at_end']} at the end; "
               f"CPU time of the runs {summary['cpu_seconds']:.1f} s)."), "",
              (f"Errors in m (initial range {summary['initial_range']:.3g} m). Divergent = final error > "
-              f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: 95 % CI over runs (a median's the order-statistic one, a mean's and a 95th percentile's the bootstrap)"
+              f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: 95 % CI over runs (a median's and a 95th "
+              "percentile's the order-statistic one, distribution-free; a mean's the studentized bootstrap)"
               + (f" (none, –, with fewer than {MIN_CI_RUNS} runs: the range of n runs covers their median with "
-                 "probability 1 − 2^(1−n), below 95 %)" if summary["runs"] < MIN_CI_RUNS else "") + "."), "",
+                 "probability 1 − 2^(1−n), below 95 %)" if summary["runs"] < MIN_CI_RUNS else "")
+              + (f"; the 95th percentile's has no upper end (∞) with fewer than {P95_UPPER_RUNS} runs: all n "
+                 "runs below it has probability 0.95^n, above 2.5 %, so they say only that it is at least the "
+                 "lower end" if summary["runs"] < P95_UPPER_RUNS else "") + "."), "",
              "| strategy | " + " | ".join(f"median err @{c}" for c in cps) + f" | mean err @{last} | p95 err @{last} "
              f"| divergent | final dist / initial | RMSE/√trCRLB known positions{bound_tag} "
              f"| RMSE/√trCRLB graph at truth{bound_tag} | NEES (2 ideal) | NEES test | s/run |",
@@ -694,10 +711,10 @@ def markdown(summary: dict, command: str) -> str:
         med = [_metres(e["median_error"][c], e["median_error_ci"][c], scale) for c in cps]
         # the mean is over the runs with an estimate (the median ranks the others the worst): say how many
         missing = e.get("missing_estimates", {}).get(last, 0)
-        mean = _metres(e["mean_error"][last], scale=scale) + (
+        mean = _metres(e["mean_error"][last], e["mean_error_ci"][last], scale) + (
             f" *({summary['runs'] - missing} of {summary['runs']})*" if missing else "")
         lines.append(f"| {s} | " + " | ".join(med) + f" | {mean} | "
-                     f"{_metres(e['p95_error'][last], scale=scale)} | "
+                     f"{_metres(e['p95_error'][last], e['p95_error_ci'][last], scale)} | "
                      f"{e['divergent_runs']} | {_f(e['final_distance_ratio'], 3)} | "
                      f"{_bound_cell(e, 'crlb', summary['runs'])} | {_bound_cell(e, 'graph_bound', summary['runs'])} | "
                      f"{_f(e['nees'], 2)} | {_nees_cell(e.get('nees_test'))} | {_f(e['runtime_per_run_s'], 3)} |")

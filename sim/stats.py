@@ -1,8 +1,10 @@
 """Statistics of the criterion comparison: confidence intervals and paired tests (pure numpy).
 
-- :func:`median_ci`: the order-statistic (distribution-free) 95 % CI of a median, of every
-  median the report gives; :func:`bootstrap_ci`: the percentile bootstrap, of its means and
-  95th percentiles.
+- :func:`quantile_ci`: the order-statistic (distribution-free) 95 % CI of a quantile, of every
+  median (:func:`median_ci`) and 95th percentile the report gives, an end the values cannot
+  give infinite (a 95th percentile's upper end below 72 values); :func:`mean_ci`: the
+  studentized bootstrap, of its means; :func:`bootstrap_ci`: the percentile bootstrap, which
+  under-covers all three at the report's run counts (docs/science.md), for other statistics.
 
 Every strategy of a comparison sees the same noise draws in run i (``compare_run.run_seed``),
 so two strategies are compared *paired*, run by run:
@@ -55,6 +57,24 @@ def min_runs_for_quantile_ci(q: float, level: float = 0.95) -> int:
     return n
 
 
+def min_runs_for_quantile_ends(q: float, level: float = 0.95) -> tuple[int, int]:
+    """The fewest values of which :func:`quantile_ci` of the ``q``-quantile has a lower end, and
+    an upper one: the smallest n with (1 - q)^n, and with q^n, at most (1 - level) / 2 (all
+    the values above the quantile, all below it, are then unlikely enough): (6, 6) for a
+    median, (2, 72) for a 95th percentile at 95 %."""
+    if not (0.0 < q < 1.0 and 0.0 < level < 1.0):
+        raise ValueError(f"min_runs_for_quantile_ends: q and level must be in (0, 1), got {q!r}, {level!r}")
+    tail = 0.5 * (1.0 - level)
+
+    def fewest(p: float) -> int:
+        n = max(1, math.ceil(math.log(tail) / math.log(p)) - 1)
+        while p**n > tail:
+            n += 1
+        return n
+
+    return fewest(1.0 - q), fewest(q)
+
+
 #: the fewest values of which :func:`bootstrap_ci` gives a 95 % interval of a median (or,
 #: as a floor, of a mean: no number of values guarantees a mean's coverage)
 MIN_CI_RUNS = min_runs_for_quantile_ci(0.5)
@@ -100,47 +120,121 @@ def _binomial_sf(successes: int, trials: int, p: float, log_choose: np.ndarray) 
 
 
 @functools.lru_cache(maxsize=1024)
-def _median_rank(n: int, level: float = 0.95) -> int:
-    """The largest l (1-based) with P(B <= l - 1) <= (1 - level) / 2 for B ~ Binomial(n, 1/2),
-    0 when even l = 1 fails (n < 6 at 95 %): [x_(l), x_(n+1-l)] is :func:`median_ci`."""
+def quantile_ci_ranks(n: int, q: float, level: float = 0.95) -> tuple[int, int]:
+    """The 1-based ranks (l, u) of :func:`quantile_ci` on ``n`` values: with B ~ Binomial(n,
+    q) the count of values below the ``q``-quantile, l the largest rank with P(B <= l - 1) <=
+    (1 - level) / 2 and u the smallest with P(B >= u) <= (1 - level) / 2, each end alone a
+    one-sided (1 + level) / 2 bound. l = 0 when even l = 1 fails (no lower end: P(B = 0) =
+    (1 - q)^n is above the tail), u = n + 1 when even u = n fails (no upper end: q^n is above
+    it); a median's ranks are l and n + 1 - l, none below 6 values at 95 %, a 95th
+    percentile's lower end from 2 values and its upper end from 72."""
+    if not (0.0 < q < 1.0 and 0.0 < level < 1.0 and n >= 1):
+        raise ValueError(f"quantile_ci_ranks: need n >= 1 and q, level in (0, 1), got {n!r}, {q!r}, {level!r}")
     tail = 0.5 * (1.0 - level)
     log_choose = _binomial_tail_logs(n)
     l = 0
-    while l + 1 <= (n + 1) // 2 and _binomial_sf(n - l, n, 0.5, log_choose) <= tail:   # P(B <= l) = P(B >= n - l)
+    while l + 1 <= n and _binomial_sf(n - l, n, 1.0 - q, log_choose) <= tail:   # P(B <= l) = P(n - B >= n - l)
         l += 1
-    return l
+    u = n + 1
+    while u - 1 >= 1 and _binomial_sf(u - 1, n, q, log_choose) <= tail:         # P(B >= u - 1)
+        u -= 1
+    return l, u
+
+
+def quantile_ci_coverage(n: int, q: float, level: float = 0.95) -> float:
+    """The exact coverage of :func:`quantile_ci` of the ``q``-quantile on ``n`` values of a
+    continuous distribution, 1 - P(B <= l - 1) - P(B >= u) (a missing end's term 0; nan when
+    it gives no interval)."""
+    l, u = quantile_ci_ranks(n, q, level)
+    if l == 0 and u == n + 1:
+        return math.nan
+    log_choose = _binomial_tail_logs(n)
+    below = _binomial_sf(n - l + 1, n, 1.0 - q, log_choose) if l >= 1 else 0.0
+    above = _binomial_sf(u, n, q, log_choose) if u <= n else 0.0
+    return 1.0 - below - above
 
 
 def median_ci_coverage(n: int, level: float = 0.95) -> float:
     """The exact coverage of :func:`median_ci` on ``n`` values of a continuous distribution,
-    1 - 2 P(B <= l - 1) (nan when it gives no interval)."""
-    l = _median_rank(n, level)
-    if l == 0:
-        return math.nan
-    return 1.0 - 2.0 * _binomial_sf(n - l + 1, n, 0.5, _binomial_tail_logs(n))
+    1 - 2 P(B <= l - 1) (nan when it gives no interval): :func:`quantile_ci_coverage` at 1/2."""
+    return quantile_ci_coverage(n, 0.5, level)
 
 
-def median_ci(values, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
-              min_n: int = MIN_CI_RUNS, level: float = 0.95) -> tuple[float, float]:
-    """The distribution-free ``level`` CI of a median: the order statistics [x_(l), x_(n+1-l)]
-    (1-based) with the largest l for which P(B <= l - 1) <= (1 - level) / 2, B ~ Binomial(n, 1/2)
-    (the count of values below the median). Its coverage, 1 - 2 P(B <= l - 1), is at least
-    ``level`` for every continuous distribution (at least that for a discrete one, the ends
-    being closed); a percentile bootstrap's is not: it held a lognormal's median in 90-93 % of
-    data sets at 6-20 values (docs/science.md). An inf (no estimate) sorts last, as the worst.
-    (nan, nan) for fewer than ``min_n`` values (:data:`MIN_CI_RUNS`: below 6 even the range
-    covers under 95 %); the draws :func:`bootstrap_ci` would take are still taken, so the
-    intervals computed after it from the same ``rng`` keep theirs."""
+def quantile_ci(values, q: float, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
+                level: float = 0.95) -> tuple[float, float]:
+    """The distribution-free ``level`` CI of the ``q``-quantile: the order statistics [x_(l),
+    x_(u)] (1-based) of :func:`quantile_ci_ranks`. Its coverage, 1 - P(B <= l - 1) - P(B >=
+    u), B ~ Binomial(n, q), is at least ``level`` for every continuous distribution (at least
+    that for a discrete one, the ends being closed). An end the values cannot give is
+    infinite: [x_(l), inf] says only that the quantile is at least x_(l) (a 95th percentile
+    of fewer than 72 values: all of them below it has probability 0.95^n, above the 2.5 %
+    tail), which the values do say with (1 + level) / 2 confidence; (nan, nan) when neither
+    end exists (a median of fewer than 6 values, a 95th percentile of one). A percentile
+    bootstrap is no such interval: of a lognormal's 95th percentile from 200 values it held it
+    in about 90 % of data sets (docs/science.md). An inf (no estimate) sorts last, as the
+    worst; a nan gives no interval. The draws :func:`bootstrap_ci` would take are still taken,
+    so the intervals computed after it from the same ``rng`` keep theirs."""
     x = np.sort(np.asarray(values, dtype=float).ravel())
     if x.size == 0:
         return (math.nan, math.nan)
     rng.integers(0, x.size, size=(n_boot, x.size))
-    if x.size < min_n or np.isnan(x).any():
+    if np.isnan(x).any():
         return (math.nan, math.nan)
-    l = _median_rank(int(x.size), level)
-    if l == 0:
+    n = int(x.size)
+    l, u = quantile_ci_ranks(n, q, level)
+    if l == 0 and u == n + 1:
         return (math.nan, math.nan)
-    return (float(x[l - 1]), float(x[x.size - l]))
+    return (float(x[l - 1]) if l >= 1 else -math.inf, float(x[u - 1]) if u <= n else math.inf)
+
+
+def median_ci(values, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
+              min_n: int = MIN_CI_RUNS, level: float = 0.95) -> tuple[float, float]:
+    """The distribution-free ``level`` CI of a median, :func:`quantile_ci` at 1/2: the order
+    statistics [x_(l), x_(n+1-l)] with the largest l for which P(B <= l - 1) <= (1 - level) / 2,
+    B ~ Binomial(n, 1/2) (the count of values below the median), coverage 1 - 2 P(B <= l - 1);
+    a percentile bootstrap's is less: it held a lognormal's median in 90-93 % of data sets at
+    6-20 values (docs/science.md). (nan, nan) for fewer than ``min_n`` values
+    (:data:`MIN_CI_RUNS`: below 6 even the range covers under 95 %), the draws still taken."""
+    x = np.asarray(values, dtype=float).ravel()
+    if 0 < x.size < min_n:
+        rng.integers(0, x.size, size=(n_boot, x.size))
+        return (math.nan, math.nan)
+    return quantile_ci(x, 0.5, rng, n_boot, level)
+
+
+def mean_ci(values, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
+            min_n: int = MIN_CI_RUNS, level: float = 0.95) -> tuple[float, float]:
+    """The studentized (bootstrap-t) ``level`` CI of a mean: with t* = (mean* - mean) /
+    (sd* / sqrt n) over resampled runs, [mean - t*_(1+level)/2 se, mean - t*_(1-level)/2 se],
+    se = sd / sqrt n. No interval of a mean has a guaranteed coverage at a finite n (a tail too
+    thin to be sampled can move it anywhere); of the bootstrap's, this one's error falls as
+    1/n where the percentile interval's falls as 1/sqrt n, and it is longer on the skewed side:
+    at 10 values it held the mean of a normal in 93-94 % of data sets and of an exponential in
+    93 %, the percentile bootstrap in 87-89 % (docs/science.md). The same draws as
+    :func:`bootstrap_ci` (nan, nan below ``min_n`` values, the draws still taken); resamples
+    with no spread (t* not finite) are left out; values without spread give the point."""
+    x = np.asarray(values, dtype=float).ravel()
+    if x.size == 0:
+        return (math.nan, math.nan)
+    idx = rng.integers(0, x.size, size=(n_boot, x.size))
+    if x.size < min_n:
+        return (math.nan, math.nan)
+    n = int(x.size)
+    mean = float(np.mean(x))
+    se = float(np.std(x, ddof=1)) / math.sqrt(n)
+    if not math.isfinite(mean) or not math.isfinite(se):
+        return (math.nan, math.nan)
+    if se == 0.0:
+        return (mean, mean)
+    xb = x[idx]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (xb.mean(axis=1) - mean) / (xb.std(axis=1, ddof=1) / math.sqrt(n))
+    t = t[np.isfinite(t)]
+    if t.size == 0:
+        return (mean, mean)
+    tail = 50.0 * (1.0 - level)
+    t_lo, t_hi = np.percentile(t, [tail, 100.0 - tail])
+    return (mean - float(t_hi) * se, mean - float(t_lo) * se)
 
 
 def clopper_pearson(successes: int, trials: int, level: float = 0.95) -> tuple[float, float]:
@@ -443,7 +537,8 @@ def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
     return out
 
 
-__all__ = ["BOOTSTRAP", "EXACT_MAX", "MIN_CI_RUNS", "P95_CI_RUNS", "bootstrap_ci", "median_ci", "median_ci_coverage", "chi2_even_quantile", "clopper_pearson", "chi2_even_sf", "holm",
-           "min_runs_for_quantile_ci", "min_runs_for_significance", "nees_test", "paired_comparison", "paired_ratio", "smallest_signed_rank_p",
+__all__ = ["BOOTSTRAP", "EXACT_MAX", "MIN_CI_RUNS", "P95_CI_RUNS", "bootstrap_ci", "median_ci", "median_ci_coverage", "mean_ci", "quantile_ci",
+           "quantile_ci_coverage", "quantile_ci_ranks", "chi2_even_quantile", "clopper_pearson", "chi2_even_sf", "holm",
+           "min_runs_for_quantile_ci", "min_runs_for_quantile_ends", "min_runs_for_significance", "nees_test", "paired_comparison", "paired_ratio", "smallest_signed_rank_p",
            "steps_to_accuracy", "verdict", "wilcoxon_signed_rank", "win_rate_ci",
            "worst_case_percentile"]

@@ -18,13 +18,18 @@ from robustloc.sim.stats import (
     clopper_pearson,
     chi2_even_sf,
     holm,
+    mean_ci,
     median_ci,
     median_ci_coverage,
     min_runs_for_quantile_ci,
+    min_runs_for_quantile_ends,
     min_runs_for_significance,
     nees_test,
     paired_comparison,
     paired_ratio,
+    quantile_ci,
+    quantile_ci_coverage,
+    quantile_ci_ranks,
     steps_to_accuracy,
     verdict,
     wilcoxon_signed_rank,
@@ -312,3 +317,125 @@ def test_median_ci_is_the_order_statistics_of_the_binomial_quantiles():
         median_ci(values, a)
         bootstrap_ci(values, np.median, b)
         assert a.integers(0, 1 << 30) == b.integers(0, 1 << 30)
+
+
+def test_quantile_ci_ranks_are_the_binomial_quantiles_of_any_quantile():
+    def cdf(k, n, q):       # P(B <= k), B ~ Binomial(n, q)
+        return sum(math.comb(n, j) * q**j * (1 - q) ** (n - j) for j in range(k + 1))
+
+    for n, q in ((20, 0.5), (4, 0.95), (50, 0.95), (71, 0.95), (72, 0.95), (200, 0.95), (30, 0.1)):
+        l, u = quantile_ci_ranks(n, q)
+        # l the largest rank with P(B <= l - 1) <= 2.5 %, u the smallest with P(B >= u) <= 2.5 %
+        assert (l == 0 or cdf(l - 1, n, q) <= 0.025) and (l == n or cdf(l, n, q) > 0.025), (n, q, l)
+        assert (u == n + 1 or 1 - cdf(u - 1, n, q) <= 0.025) and (u == 1 or 1 - cdf(u - 2, n, q) > 0.025), (n, q, u)
+        below = cdf(l - 1, n, q) if l else 0.0
+        above = 1 - cdf(u - 1, n, q) if u <= n else 0.0
+        assert quantile_ci_coverage(n, q) == pytest.approx(1 - below - above, abs=1e-9)
+    assert quantile_ci_ranks(20, 0.5) == (6, 15)
+    # a 95th percentile: all n values below it has probability 0.95^n, above 2.5 % up to 71 values
+    assert quantile_ci_ranks(71, 0.95)[1] == 72 and quantile_ci_ranks(72, 0.95)[1] == 72
+    assert 0.95**71 > 0.025 >= 0.95**72
+    assert min_runs_for_quantile_ends(0.95) == (2, 72) and min_runs_for_quantile_ends(0.5) == (MIN_CI_RUNS,) * 2
+    # the median's interval is the quantile's at 1/2
+    x = np.random.default_rng(2).lognormal(size=33)
+    assert median_ci(x, np.random.default_rng(0)) == quantile_ci(x, 0.5, np.random.default_rng(0))
+    with pytest.raises(ValueError):
+        quantile_ci_ranks(10, 1.0)
+
+
+def test_a_95th_percentile_of_too_few_runs_for_an_upper_end_gets_only_its_lower_one():
+    # 4 values: P(B <= 2) = 0.014 <= 2.5 % < P(B <= 3) = 0.19, so the 95th percentile is at least
+    # the 3rd smallest with 97.5 % confidence, and nothing bounds it above: [x_(3), inf], not a
+    # bootstrap interval inside the values (which held it in 12-20 % of data sets, docs/science.md)
+    x = np.array([0.4, 0.1, 0.3, 0.2])
+    assert quantile_ci(x, 0.95, np.random.default_rng(0)) == (0.3, math.inf)
+    assert quantile_ci_coverage(4, 0.95) == pytest.approx(1 - sum(
+        math.comb(4, j) * 0.95**j * 0.05 ** (4 - j) for j in range(3)))
+    # one value: neither end (P(B = 0) = 5 %): no interval
+    assert all(math.isnan(v) for v in quantile_ci([0.2], 0.95, np.random.default_rng(0)))
+    # from 72 values both ends; a run without an estimate (inf) is the worst, the upper end then inf
+    y = np.random.default_rng(1).lognormal(size=72)
+    lo, hi = quantile_ci(y, 0.95, np.random.default_rng(0))
+    assert np.sort(y)[63] == lo < hi == np.sort(y)[71]
+    assert quantile_ci(np.append(y[:71], np.inf), 0.95, np.random.default_rng(0))[1] == math.inf
+    # it takes the draws a bootstrap of the runs takes: the intervals after it do not move
+    for values in (x, y):
+        a, b = np.random.default_rng(4), np.random.default_rng(4)
+        quantile_ci(values, 0.95, a)
+        bootstrap_ci(values, _p95, b, min_n=P95_CI_RUNS)
+        assert a.integers(0, 1 << 30) == b.integers(0, 1 << 30)
+
+
+def test_quantile_ci_covers_a_95th_percentile_where_the_bootstrap_does_not():
+    # 1000 lognormal data sets of 50 values: the order-statistic interval's exact miss rate is
+    # 1.2 %; a 95 % interval misses in Binomial(1000, <= 0.05), at most 50 expected (sd 6.9), so
+    # at most 75 fails a correct one with probability under 1e-3; the percentile bootstrap
+    # missed 111 of them (coverage 0.89)
+    truth = math.exp(1.6448536269514722)
+    rng = np.random.default_rng(np.random.SeedSequence([12, 50]))
+    misses = {"order": 0, "bootstrap": 0}
+    for _ in range(1000):
+        x = rng.lognormal(0.0, 1.0, 50)
+        lo, hi = quantile_ci(x, 0.95, rng, n_boot=500)
+        misses["order"] += not lo <= truth <= hi
+        lo, hi = bootstrap_ci(x, _p95, rng, n=500, min_n=1)
+        misses["bootstrap"] += not lo <= truth <= hi
+    assert misses["order"] <= 75 and misses["bootstrap"] > 75, misses
+    expected = 1000 * (1.0 - quantile_ci_coverage(50, 0.95))
+    assert abs(misses["order"] - expected) <= 4.0 * math.sqrt(expected) + 1.0, (misses, expected)
+
+
+def test_mean_ci_is_the_studentized_bootstrap_of_the_same_draws():
+    x = np.random.default_rng(3).exponential(size=12)
+    idx = np.random.default_rng(8).integers(0, 12, size=(2000, 12))
+    xb = x[idx]
+    se = x.std(ddof=1) / math.sqrt(12)
+    t = (xb.mean(axis=1) - x.mean()) / (xb.std(axis=1, ddof=1) / math.sqrt(12))
+    t_lo, t_hi = np.percentile(t, [2.5, 97.5])
+    lo, hi = mean_ci(x, np.random.default_rng(8))
+    assert (lo, hi) == pytest.approx((x.mean() - t_hi * se, x.mean() - t_lo * se), rel=1e-12)
+    # longer on the skewed side than the percentile bootstrap's
+    b_lo, b_hi = bootstrap_ci(x, np.mean, np.random.default_rng(8))
+    assert hi - x.mean() > b_hi - x.mean()
+    # below 6 values none; no spread, the point; the draws of a bootstrap of the runs either way
+    assert all(math.isnan(v) for v in mean_ci(x[:5], np.random.default_rng(0)))
+    assert mean_ci(np.full(8, 0.3), np.random.default_rng(0)) == (0.3, 0.3)
+    for values in (x, x[:5], np.full(8, 0.3)):
+        a, b = np.random.default_rng(4), np.random.default_rng(4)
+        mean_ci(values, a)
+        bootstrap_ci(values, np.mean, b)
+        assert a.integers(0, 1 << 30) == b.integers(0, 1 << 30)
+
+
+def test_mean_ci_covers_a_skewed_mean_better_than_the_percentile_bootstrap():
+    # 1000 exponential data sets of 10 values (a mean NEES, an error): no interval of a mean has a
+    # guaranteed coverage, but the studentized one held it in about 94 % (52 misses measured),
+    # the percentile bootstrap in about 87 % (128): at most 90 misses is 4.8 sd above the first's
+    # and 3.8 sd below the second's
+    rng = np.random.default_rng(np.random.SeedSequence([13, 10]))
+    misses = {"studentized": 0, "bootstrap": 0}
+    for _ in range(1000):
+        x = rng.exponential(1.0, 10)
+        lo, hi = mean_ci(x, rng, n_boot=500)
+        misses["studentized"] += not lo <= 1.0 <= hi
+        lo, hi = bootstrap_ci(x, np.mean, rng, n=500)
+        misses["bootstrap"] += not lo <= 1.0 <= hi
+    assert misses["studentized"] <= 90 < misses["bootstrap"], misses
+
+
+def test_a_verdict_keeps_its_level_where_the_wilcoxon_test_alone_does_not():
+    # a skewed per-run log ratio with median 0 (true median ratio 1) but a positive pseudo-median:
+    # the Wilcoxon p alone is below 5 % in about 27 % of 400 data sets of 50 pairs; the verdict
+    # needs the median ratio's CI to exclude 1 as well, a test at 2.5 % a side (10 of 400
+    # expected at most, sd 3.1), so at most 20 "higher"
+    rng = np.random.default_rng(np.random.SeedSequence([14, 50]))
+    called = {"lower": 0, "higher": 0, "wilcoxon": 0}
+    for _ in range(400):
+        e_b = np.exp(rng.standard_normal(50))
+        e_s = e_b * np.exp(0.5 * (np.exp(rng.standard_normal(50)) - 1.0))
+        p = paired_comparison(e_s, e_b, rng, n_boot=200)
+        v = verdict(p["median_ratio_ci"], p["wilcoxon_p"], 0.05)
+        if v != "not significant":
+            called[v] += 1
+        called["wilcoxon"] += p["wilcoxon_p"] < 0.05
+    assert called["lower"] <= 20 and called["higher"] <= 20 and called["wilcoxon"] > 60, called
