@@ -699,9 +699,9 @@ def markdown(summary: dict, command: str) -> str:
               "percentile's the order-statistic one, distribution-free; a mean's the studentized bootstrap)"
               + (f" (none, –, with fewer than {MIN_CI_RUNS} runs: the range of n runs covers their median with "
                  "probability 1 − 2^(1−n), below 95 %)" if summary["runs"] < MIN_CI_RUNS else "")
-              + (f"; the 95th percentile's has no upper end (∞) with fewer than {P95_UPPER_RUNS} runs: all n "
-                 "runs below it has probability 0.95^n, above 2.5 %, so they say only that it is at least the "
-                 "lower end" if summary["runs"] < P95_UPPER_RUNS else "") + "."), "",
+              + (f"; the 95th percentile's has no upper end (∞) with fewer than {P95_UPPER_RUNS} runs: that all n "
+                 "runs fall below it has probability 0.95^n, over 2.5 %, so the runs say only that it is at least "
+                 "the lower end" if summary["runs"] < P95_UPPER_RUNS else "") + "."), "",
              "| strategy | " + " | ".join(f"median err @{c}" for c in cps) + f" | mean err @{last} | p95 err @{last} "
              f"| divergent | final dist / initial | RMSE/√trCRLB known positions{bound_tag} "
              f"| RMSE/√trCRLB graph at truth{bound_tag} | NEES (2 ideal) | NEES test | s/run |",

@@ -789,3 +789,24 @@ def test_a_mean_error_over_fewer_runs_than_the_median_says_how_many(tmp_path):
             for name in ("identification-d", "posterior-d")}
     assert rows["posterior-d"].split(" | ")[4].endswith("*(1 of 2)*"), rows
     assert "of 2)*" not in rows["identification-d"].split(" | ")[4], rows
+
+
+def test_a_95th_percentile_of_4_runs_has_only_a_lower_end_and_says_so(tmp_path):
+    """The 95th percentile of n runs has no upper end below 72 runs (all n below it has
+    probability 0.95^n, over 2.5 %): summary.json gives [x_(3), null] from 4 runs, the order
+    statistic, not a bootstrap interval inside the runs, and summary.md prints the open end
+    as ∞ and says why; the mean's studentized interval needs 6 runs, so none."""
+    import csv
+
+    res = compare("paper-2016", runs=4, steps=6, strategies="identification-d", out=tmp_path / "o", figures=False)
+    with open(tmp_path / "o" / "runs.csv", newline="") as f:
+        final = sorted(float(r["error"]) for r in csv.DictReader(f) if r["step"] == "6")
+    e = res.summary["strategies"]["identification-d"]
+    assert len(final) == 4 and all(math.isfinite(v) for v in final)
+    assert e["p95_error_ci"]["6"] == [pytest.approx(final[2], abs=1e-8), None]
+    assert e["mean_error_ci"]["6"] == [None, None] and e["median_error_ci"]["6"] == [None, None]
+    md = (tmp_path / "o" / "summary.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| identification-d | "))
+    mean_cell, p95_cell = row.split(" | ")[4:6]
+    assert mean_cell.endswith("[–, –]") and re.fullmatch(r"\d\.\d+ \[\d\.\d+, ∞\]", p95_cell), row
+    assert "the 95th percentile's has no upper end (∞) with fewer than 72 runs" in md
