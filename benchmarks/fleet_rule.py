@@ -10,7 +10,7 @@ before it in the round, ``pending``) and with those targets ignored (``RunSpec.s
 = False``: each vehicle plans as if alone on the shared estimate; a measurement, no rule the
 service runs). One JSON line: per strategy and checkpoint (steps/3, 2 steps/3, steps: the
 comparison's), the median error of each (m), the paired median per-run ratio shared / alone
-with its bootstrap 95 % CI, the win rate of the shared rule, the two-sided Wilcoxon
+with its order-statistic 95 % CI, the win rate of the shared rule, the two-sided Wilcoxon
 signed-rank p, Holm-adjusted over the strategies at that checkpoint, and the verdict
 ("lower": the fleet rule localises better; CI excludes 1 and p (Holm) < 0.05); and per
 strategy the closest pair of vehicles at the last step, median over runs, in steps, with

@@ -12,7 +12,7 @@ Reads three ``robustloc compare`` output directories of the same strategies, run
 ``--close`` and ``--spread`` two fleets' (runs.csv, paths.csv), ``--one`` one robot's
 (runs.csv). One JSON line: per strategy and checkpoint (steps/3, 2 steps/3, steps: the
 comparison's), each error median (m) and the paired comparisons close / one, close / spread
-and spread / one (sim.stats.paired_comparison: median per-run ratio with its bootstrap 95 %
+and spread / one (sim.stats.paired_comparison: median per-run ratio with its order-statistic 95 %
 CI, win rate, Wilcoxon p Holm-adjusted over the strategies at that checkpoint, verdict); per
 strategy from paths.csv the closest pair of the close fleet (median over runs, in steps of
 ``--scenario``, the close fleet's) at its start and steps 1, 10, steps/3 and steps and its

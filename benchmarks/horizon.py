@@ -7,7 +7,7 @@ of ``graphs.policy.Rule.horizon`` bearings set to each of ``--horizons`` in turn
 (``RunSpec.horizon``; a diagnostic: a rule name fixes the horizon everywhere else), paired run by run with
 identification-d under the same noise (``sim.compare_run.simulate_run``, seed ``[seed, run]``).
 One JSON line per horizon: the median per-run error ratio at the last step with its
-bootstrap 95 % CI, the win rate, divergent runs (final error > 0.5 m), the mean NEES and the
+order-statistic 95 % CI, the win rate, divergent runs (final error > 0.5 m), the mean NEES and the
 mean final distance to the source, m (the initial range is 1 m).
 """
 

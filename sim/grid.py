@@ -239,7 +239,7 @@ def _f(v, nd=3):
 def grid_markdown(result: dict, command: str) -> str:
     """grid.md: one table (rows scenario, columns strategy) and the per-scenario claims."""
     strategies, baseline = result["strategies"], result["baseline"]
-    cell = (f"Cell: the paired median per-run error ratio to {baseline} at the last step [bootstrap "
+    cell = (f"Cell: the paired median per-run error ratio to {baseline} at the last step [order-statistic "
             "95 % CI], **bold** when the verdict is significant (CI excludes 1 and Holm-adjusted Wilcoxon "
             "p < 0.05; ↓ lower error, ↑ higher), then divergent runs and the NEES (2 = consistent)."
             if baseline is not None else

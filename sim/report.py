@@ -351,9 +351,9 @@ def reference_comparisons(summary: dict) -> int:
 
 #: each claim's test, as summary.json's ``test`` and summary.md print it
 CLAIM_TESTS = {
-    "circle": ("95 % bootstrap CI of the mean final distance / initial range: holds when inside 0.8–1.2, "
+    "circle": ("95 % studentized bootstrap CI of the mean final distance / initial range: holds when inside 0.8–1.2, "
                "does not hold when wholly outside"),
-    "spiral": "95 % bootstrap CI of the mean final distance / initial range: holds when below 0.8, does not hold "
+    "spiral": "95 % studentized bootstrap CI of the mean final distance / initial range: holds when below 0.8, does not hold "
               "when at or above 0.8",
     "error": ("paired median per-run error ratio: holds when its 95 % order-statistic CI is below 1 and the "
               f"Holm-adjusted Wilcoxon signed-rank p < {ALPHA:g}, does not hold when above 1 with that p"),
@@ -413,7 +413,7 @@ def claims(summary: dict) -> dict:
     "does not hold" only when the data refute it; otherwise "not significant". A claim is
     judged only when the run could refute it:
 
-    - circle: identification-d's mean final distance / initial range, by its 95 % bootstrap CI:
+    - circle: identification-d's mean final distance / initial range, by its 95 % studentized bootstrap CI:
       inside 0.8..1.2 holds, wholly outside does not hold;
     - spiral: uncertainty-d / posterior-d / paper-uncertainty-d's CI wholly below 0.8 holds,
       wholly at or above it does not hold; both shape claims need at least
