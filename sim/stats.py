@@ -170,8 +170,8 @@ def quantile_ci(values, q: float, rng: np.random.Generator, n_boot: int = BOOTST
     of fewer than 72 values: all of them below it has probability 0.95^n, above the 2.5 %
     tail), which the values do say with (1 + level) / 2 confidence; (nan, nan) when neither
     end exists (a median of fewer than 6 values, a 95th percentile of one). A percentile
-    bootstrap is no such interval: of a lognormal's 95th percentile from 200 values it held it
-    in about 90 % of data sets (docs/science.md). An inf (no estimate) sorts last, as the
+    bootstrap is no such interval: of a lognormal's 95th percentile it held it in 40 % of data
+    sets of 10 values, 93 % of 200 (docs/science.md). An inf (no estimate) sorts last, as the
     worst; a nan gives no interval. The draws :func:`bootstrap_ci` would take are still taken,
     so the intervals computed after it from the same ``rng`` keep theirs."""
     x = np.sort(np.asarray(values, dtype=float).ravel())
@@ -209,8 +209,8 @@ def mean_ci(values, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
     se = sd / sqrt n. No interval of a mean has a guaranteed coverage at a finite n (a tail too
     thin to be sampled can move it anywhere); of the bootstrap's, this one's error falls as
     1/n where the percentile interval's falls as 1/sqrt n, and it is longer on the skewed side:
-    at 10 values it held the mean of a normal in 93-94 % of data sets and of an exponential in
-    93 %, the percentile bootstrap in 87-89 % (docs/science.md). The same draws as
+    at 10 values it held the mean of a normal in 96 % of data sets and of an exponential in
+    94 %, the percentile bootstrap in 91 and 85 % (docs/science.md). The same draws as
     :func:`bootstrap_ci` (nan, nan below ``min_n`` values, the draws still taken); resamples
     with no spread (t* not finite) are left out; values without spread give the point."""
     x = np.asarray(values, dtype=float).ravel()
