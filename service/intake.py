@@ -284,15 +284,16 @@ class BearingIntake:
         """For a late bearing (older than the vehicle's newest pose, within the reorder
         window): the pose it goes onto, the existing one nearest its time (the graph's poses
         are a chain in time: none is inserted), that pose's time, and its distance (m) from
-        where the vehicle was at the bearing's time (:meth:`VehicleState.belief_at`). None
-        for one at or after the newest pose (a pose of its own, where it was taken)."""
+        where the vehicle was at the bearing's time (:meth:`VehicleState.belief_at`; infinite
+        when nothing tells: no belief kept of that pose, no position known). None for one at
+        or after the newest pose (a pose of its own, where it was taken)."""
         if b.time >= vs.pose_times[-1] - 1e-9:
             return None
         k, pk = vs.pose_near(b.time)
         tk = float(vs.pose_times[k])
         at = vs.belief_at(b.time)
-        if pk is None or at is None:   # a pose older than any kept: nothing tells how far
-            return k, tk, 0.0
+        if pk is None or at is None:   # nothing tells how far: not as if where it was taken
+            return k, tk, math.inf
         return k, tk, math.hypot(pk[0] - at[0], pk[1] - at[1])
 
     def _placed_sigma(self, vs: VehicleState, b: Bearing, late: tuple[int, float, float] | None
@@ -395,6 +396,12 @@ class BearingIntake:
                     f"a sigma of at most {PLACEMENT_SIGMA_MAX:.3g} rad")
         who = f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s"
         error = bound - (0.0 if late is None else late[2])
+        if late is not None and math.isinf(late[2]):
+            self.counters["bearing.late_off_pose"] += 1
+            self._refuse_bearing(b.vehicle,
+                f"{who} came late (its newest pose is at {_seconds(float(vs.pose_times[-1]))} s): nothing tells how "
+                f"far the pose nearest its time, at {_seconds(late[1])} s, is from where it was: refused")
+            return
         if late is not None and error <= 0.0:   # at a sample, or where the vehicle stood: its pose alone
             self.counters["bearing.late_off_pose"] += 1
             self._refuse_bearing(b.vehicle,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
@@ -33,6 +34,10 @@ from robustloc.graphs.records import BEARING_STD_MAX
 from robustloc.service.config import ESTIMATOR_KEYS, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.journal import JournalEvent
 from robustloc.service.vehicles import Control, Link, Mission, Phase, VehicleState, bearing_key
+
+#: planning samples kept per vehicle while a journal is replayed (those within the reorder
+#: window become anchors: at 20 updates a second, a 51 s window)
+ANCHOR_SAMPLES = 1024
 
 log = logging.getLogger(__name__)
 
@@ -260,6 +265,8 @@ class Recovery:
         completing: list[VehicleState] = []      # vehicles whose step the next update completes
         completed: list[VehicleState] = []       # ... and those the last update completed
         last_plans: dict[int, dict[str, Any]] = {}   # vehicle -> its last journaled plan
+        #: vehicle -> the telemetry samples (t s, x, y) its updates were planned from, newest last
+        plan_samples: dict[str, deque] = {}
         for ev in self.journal.events():
             progress(self.restored_events)   # the events replayed before this one
             self.restored_events += 1
@@ -320,6 +327,8 @@ class Recovery:
                 self.snapshot, self.snapshot_wall = snap, ev.wall
             if ev.kind == "update":
                 plan_from, planned = p.get("plan_from", {}), set()
+                for key, sample in plan_from.items():
+                    plan_samples.setdefault(key, deque(maxlen=ANCHOR_SAMPLES)).append(sample)
                 completed, completing = completing, []
             if vs is None:
                 continue
@@ -339,13 +348,10 @@ class Recovery:
                     completing.append(vs)
         progress.finished(self.restored_events)
         for vs in self.vehicles.values():
-            # where each vehicle was last known: what a bearing between then and its first live
-            # sample is placed from, by the rule of a gap of its telemetry (BearingIntake._refuse_in_gap)
-            known = [] if vs.belief is None else [(float(vs.pose_times[-1]), *vs.belief)]
-            sample = plan_from.get(str(vs.vehicle))
-            if sample is not None:
-                known.append(tuple(float(c) for c in sample[:3]))
-            vs.anchors = tuple(sorted(set(known)))
+            # where each vehicle was known to be over the reorder window: what a late bearing, and
+            # one between then and its first live sample, is placed from, by the rule of a gap
+            # of its telemetry (BearingIntake._placement)
+            vs.anchors = restart_anchors(vs, plan_samples.get(str(vs.vehicle), ()), self.config.reorder_window)
         for v, p in last_plans.items():
             self.last_plan[v] = Plan.from_dict(p)
         for vs in self.vehicles.values():
@@ -450,3 +456,24 @@ class Recovery:
                 self.out.publish("plan", p.to_bytes())
             self.counters["restore.replanned"] += len(plans)
             log.info("restore: recomputed %d plan(s) of the last update", len(plans))
+
+
+def restart_anchors(vs: VehicleState, plan_samples, window: float) -> tuple:
+    """Where the journal has ``vs`` over the reorder window (``window`` s before its newest
+    bearing, and the last position before that), oldest first: its poses (time, believed
+    x, y) and the telemetry samples its updates were planned from (``plan_samples``, (t, x,
+    y, ...)). A late bearing after a restart (its publisher's re-delivery) falls between two
+    of them as between two telemetry samples; without them the pose nearest it was taken
+    for where it was. () for a vehicle without a pose."""
+    if vs.belief is None:
+        return ()
+    kept = len(vs.pose_beliefs)
+    known = [(float(t), *xy) for t, xy in zip(vs.pose_times[len(vs.pose_times) - kept:], vs.pose_beliefs)]
+    known += [tuple(float(c) for c in s[:3]) for s in plan_samples]
+    known = sorted(set(known))
+    horizon = vs.last_bearing_time - window
+    first = 0
+    while first + 1 < len(known) and known[first + 1][0] <= horizon:
+        first += 1
+    return tuple(known[first:])
+
