@@ -230,6 +230,8 @@ class MavlinkLink:
         self._delay = FrameDelay()
         self._late = False
         self._arrived = time.monotonic()
+        #: arrival (monotonic s) of the frame the link's thread is decoding or delivering, None between frames
+        self._handling: float | None = None
 
         self._miss_listener: Any = None
         self._matcher: Any = None
@@ -293,6 +295,18 @@ class MavlinkLink:
     def backlog(self) -> dict[str, int]:
         """Samples waiting in the inbound queue now (``queued``) and the most it held (``queued_max``)."""
         return {"queued": self._inbox.qsize(), "queued_max": self._queued_max}
+
+    def undelivered_since(self) -> float | None:
+        """When (monotonic s) the oldest frame not yet handed to the callbacks arrived: the
+        one the link's thread is on, else the first in its inbox; None when none waits.
+        Frames are delivered in arrival order, so none that arrived before it has been
+        missed, and every one after it may still be waiting."""
+        handling = self._handling
+        if handling is not None:
+            return handling
+        with self._inbox.mutex:
+            head = self._inbox.queue[0] if self._inbox.queue else None
+        return head[2] if head else None
 
     def add_callback(self, fn: MessageCallback) -> None:
         """Call ``fn(msg)`` for every good message, on the link's worker thread (keep it quick)."""
@@ -527,7 +541,11 @@ class MavlinkLink:
                 return
             if item:
                 data, self._late, self._arrived, peer = item
-                self._handle_peer(data) if peer else self._handle(data)
+                self._handling = self._arrived
+                try:
+                    self._handle_peer(data) if peer else self._handle(data)
+                finally:
+                    self._handling = None
             if self._signer is not None:
                 with self._codec_lock:
                     self._signer.maybe_persist()

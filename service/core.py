@@ -23,6 +23,7 @@ import logging
 import math
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -139,6 +140,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         #: the transport's push-back: () -> math.inf while the service is behind on its input,
         #: else the clock s it last caught up (-inf: never behind); set by service.daemon
         self.behind_until = lambda: -math.inf
+        #: vehicle -> when (clock s) the oldest of its link's frames not yet decoded and handed on
+        #: arrived, None when none waits (MavlinkLink.undelivered_since); set by service.daemon
+        self.undelivered_since: Callable[[int], float | None] = lambda _vehicle: None
         self.input_behind = False   # read at each tick: no new command to any vehicle while True
         self.closing = False        # shutting down: a held round is journaled, nothing planned
         self.bearing_keys = PayloadKeys(config.bearing_key, config.vehicles) if config.bearing_key else None
@@ -384,6 +388,16 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         held upstream by its own push-back), at most ``backlog_grace`` s of it."""
         return now - max(since, min(self.behind_until(), since + self.config.backlog_grace))
 
+    def _heartbeat_undecoded(self, vs: VehicleState, heard: float, now: float) -> bool:
+        """A heartbeat of ``vs`` that arrived in time may still wait on its link's thread (its
+        inbox deep: a burst, a thread short of CPU): a frame that arrived before ``heard`` +
+        heartbeat_timeout is not decoded yet. Its frames are decoded in arrival order, so once
+        every one of them is, a silence past the timeout is sure. Held at most
+        ``backlog_grace`` s past the timeout, as the service's own backlog (:meth:`_waited`)."""
+        timeout = self.config.heartbeat_timeout
+        oldest = self.undelivered_since(vs.vehicle)
+        return oldest is not None and oldest <= heard + timeout and now - heard <= timeout + self.config.backlog_grace
+
     def _looked(self, vs: VehicleState, now: float, staged: bool = False) -> bool:
         """The vehicle's first look before its first move: the estimator has a bearing of
         its own (the decision rule turns from it; ``staged``: or one is staged for the
@@ -533,7 +547,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             # behind a backlog was heard when it arrived
             heard = self.heard_at(vs)
             if heard is not None and vs.link not in (Link.LOST, Link.REBOOTED) and \
-                    self._waited(heard, now) > self.config.heartbeat_timeout:
+                    self._waited(heard, now) > self.config.heartbeat_timeout and \
+                    not self._heartbeat_undecoded(vs, heard, now):
                 vs.link, vs.configure_commands, vs.lost_heard = Link.LOST, 0, heard
                 self.counters["vehicle.heartbeat_lost"] += 1
                 self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - heard:.1f} s: "

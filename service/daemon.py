@@ -287,6 +287,7 @@ class Service:
                                     restore_progress=self.restore_progress)
             self.core.heard = self._heard
             self.core.behind_until = self.behind_until
+            self.core.undelivered_since = lambda v: self.links[v].undelivered_since() if v in self.links else None
             self.core.counter_sources.append(self._link_counters)
             # history + recovery: bearings the vehicles published while this service was down
             # (or a link was cut) are fetched from their publishers' caches; the core skips

@@ -1,0 +1,142 @@
+"""A link's own thread falls behind: the vehicle's frames wait in its inbox, undecoded,
+while the worker's queue is empty (the service is not behind on its input).
+
+Each link decodes its frames on its own thread, and the service notes its autopilot's
+heartbeat as heard (at the frame's arrival, stamped on Zenoh's thread) only once that
+thread has decoded it. Here a consumer of the service's link holds that thread (as CPU
+starvation or a slow write on it would). Heartbeats keep arriving at 5 Hz meanwhile; the
+vehicle must not be declared lost for them (before, it was, heartbeat_timeout after the last decoded one), and a vehicle that
+really goes silent behind the stuck thread is still declared lost within
+heartbeat_timeout + backlog_grace (the rule of tests/test_backlog.py for the worker's queue).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+from conftest import wait_until
+from test_backlog import open_pair
+
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+
+TIMEOUT, GRACE = 1.0, 3.0   # s: heartbeat_timeout, backlog_grace
+
+
+class SlowConsumer:
+    """A consumer on vehicle 1's link thread (a callback of the service's own link, after the
+    service's): while ``stall`` is in force it holds the thread on the message it was given,
+    as a thread starved of CPU or stuck in a write would, so the link's next frames wait in
+    its inbox; ``resume`` lets it go."""
+
+    def __init__(self, link) -> None:
+        self.go = threading.Event()
+        self.go.set()
+        self.held = threading.Event()
+        link.add_callback(self._on_message)
+
+    def _on_message(self, _msg) -> None:
+        if not self.go.is_set():
+            self.held.set()
+            self.go.wait(60)
+
+    def stall(self) -> None:
+        self.held.clear()
+        self.go.clear()
+
+    def resume(self) -> None:
+        self.go.set()
+
+
+class Autopilot:
+    """Vehicle 1 over real Zenoh (pymavlink codec): heartbeat (GUIDED, armed) and
+    LOCAL_POSITION_NED at 5 Hz (the heartbeat while ``beating``)."""
+
+    def __init__(self, pair) -> None:
+        self.link = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
+        self.beating, self.stop = threading.Event(), threading.Event()
+        self.beating.set()
+        self.last_beat = 0.0
+        self.t0 = time.monotonic()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def ms(self) -> int:
+        return 1000 + int(1000 * (time.monotonic() - self.t0))
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            if self.beating.is_set():
+                self.link.send(self.link.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
+                self.last_beat = time.monotonic()
+            self.link.send(self.link.mav.local_position_ned_encode(self.ms(), 0.0, 0.0, 0, 0, 0, 0))
+            self.stop.wait(0.2)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        self.link.close()
+
+
+def _stick(svc: Service, consumer: SlowConsumer) -> None:
+    """Hold the link's thread: the vehicle's next frames stay in its inbox."""
+    link = svc.links[1]
+    consumer.stall()
+    assert consumer.held.wait(10), "the link's thread never took a message"
+    assert wait_until(lambda: link.backlog["queued"] >= 2, 10), link.backlog
+
+
+@pytest.fixture
+def rig(tmp_path):
+    pair = open_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
+                           heartbeat_timeout=TIMEOUT, backlog_grace=GRACE)
+    autopilot = None
+    try:
+        with Service(config, session=pair.a) as svc:
+            consumer = SlowConsumer(svc.links[1])
+            autopilot = Autopilot(pair)
+            vs = svc.core.vehicles[1]
+            assert wait_until(lambda: vs.hb_wall is not None and vs.link not in ("waiting", "lost"), 20), vs.link
+            try:
+                yield svc, consumer, autopilot
+            finally:
+                consumer.resume()   # let the link's thread go before the service stops
+    finally:
+        if autopilot is not None:
+            autopilot.close()
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_stuck_link_thread_keeps_a_vehicle_whose_heartbeats_keep_arriving(rig):
+    svc, consumer, autopilot = rig
+    c, link = svc.core.counters, svc.links[1]
+    _stick(svc, consumer)
+    stuck = time.monotonic()
+    # heartbeats keep arriving, undecoded behind the stuck write, for 3x heartbeat_timeout
+    assert not wait_until(lambda: c["vehicle.heartbeat_lost"] > 0, 3 * TIMEOUT), \
+        f"declared lost {time.monotonic() - stuck:.1f} s into the stall, heartbeats still arriving"
+    assert svc.behind_until() != float("inf") and link.backlog["queued"] >= 10   # the worker is not behind
+    consumer.resume()
+    assert wait_until(lambda: link.backlog["queued"] == 0, 30), link.backlog
+    assert wait_until(lambda: svc.core.heard_at(svc.core.vehicles[1]) >= autopilot.last_beat - 0.5, 10)
+    assert c["vehicle.heartbeat_lost"] == 0 and c.get("vehicle.heartbeat_back", 0) == 0
+
+
+def test_a_vehicle_silent_behind_a_stuck_link_is_lost_within_timeout_plus_grace(rig):
+    """Negative control: the vehicle stops its heartbeats (its telemetry goes on) while its
+    link's thread is stuck: lost after heartbeat_timeout, at most backlog_grace later."""
+    svc, consumer, autopilot = rig
+    c = svc.core.counters
+    _stick(svc, consumer)
+    autopilot.beating.clear()
+    silent = autopilot.last_beat
+    assert wait_until(lambda: c["vehicle.heartbeat_lost"] == 1, TIMEOUT + GRACE + 5), \
+        ("never declared lost", svc.core.vehicles[1].link, {k: v for k, v in c.items() if k.startswith("vehicle.")})
+    verdict = next(r for r in reversed(list(svc.core.rejections)) if "heartbeat lost" in r.reason)
+    declared = verdict.time - (time.time() - time.monotonic())
+    assert TIMEOUT < declared - silent <= TIMEOUT + GRACE + 1.0, declared - silent
