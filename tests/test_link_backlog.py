@@ -5,9 +5,10 @@ Each link decodes its frames on its own thread, and the service notes its autopi
 heartbeat as heard (at the frame's arrival, stamped on Zenoh's thread) only once that
 thread has decoded it. Here a consumer of the service's link holds that thread (as CPU
 starvation or a slow write on it would). Heartbeats keep arriving at 5 Hz meanwhile; the
-vehicle must not be declared lost for them (before, it was, heartbeat_timeout after the last decoded one), and a vehicle that
-really goes silent behind the stuck thread is still declared lost within
-heartbeat_timeout + backlog_grace (the rule of tests/test_backlog.py for the worker's queue).
+vehicle must not be declared lost for them (before, it was, heartbeat_timeout after the
+last decoded one), and a vehicle that really goes silent behind the stuck thread is still
+declared lost within heartbeat_timeout + backlog_grace (the rule of tests/test_backlog.py
+for the worker's queue).
 """
 
 from __future__ import annotations
