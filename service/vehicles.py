@@ -269,12 +269,15 @@ class VehicleState:
     origin_requests: int = 0
     origin_asked: bool = False        # the service's request for the origin awaits its COMMAND_ACK
     attitude_times: deque = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))   # its ATTITUDEs' clock s
-    #: the telemetry rate (VehicleControl.ask_telemetry_rates): the message ids found at it or
-    #: answered, those asked for and not yet acked, requests sent, wall s of the last
+    #: the telemetry rate (VehicleControl.ask_telemetry_rates): the message ids found at it,
+    #: answered or given up on; the one whose SET_MESSAGE_INTERVAL is in flight (None: none),
+    #: the requests sent of it, wall s of the last request or answer; vehicle clock s after
+    #: which its samples tell the rate it sends at (a silence, maybe a boot, starts it afresh)
     rate_settled: set = field(default_factory=set)
-    rate_pending: tuple = ()
+    rate_pending: int | None = None
     rate_requests: int = 0
     rate_wall: float = -math.inf
+    rate_since: dict = field(default_factory=dict)
     unmapped: list = field(default_factory=list)   # Unix-stamped Bearings before the first SYSTEM_TIME
     bearings_used: int = 0           # its bearings the estimator took (its first look is one)
     bearings_refused: int = 0        # its bearings refused since it last had one accepted
@@ -463,13 +466,30 @@ class VehicleState:
         self._period = (newest, period)
         return period
 
-    def sent_every(self, msg_id: int) -> float | None:
+    def sent_every(self, msg_id: int, since: float = -math.inf) -> float | None:
         """s (vehicle clock) between the vehicle's ``msg_id`` (one of RATE_MESSAGES) as it
-        sends them now: the median interval of its last RATE_SAMPLES; None before those came."""
+        sends them now: the median interval of its last RATE_SAMPLES, of those after vehicle
+        time ``since`` s; None before those came."""
         n = len(self.telemetry)
         times = [self.telemetry[i][0] for i in range(max(0, n - RATE_SAMPLES), n)] \
             if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED else list(self.attitude_times)
+        times = [t for t in times if t > since]
         return median_gap(times) if len(times) >= RATE_SAMPLES else None
+
+    def newest_of(self, msg_id: int) -> float:
+        """Vehicle clock s of its newest ``msg_id`` (one of RATE_MESSAGES); -inf before one."""
+        if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            return self.telemetry_time
+        return self.attitude_times[-1] if self.attitude_times else -math.inf
+
+    def rates_afresh(self) -> None:
+        """Its telemetry rates are to be measured again, on samples from now on: it was
+        silent (an autopilot is while it boots, and a rebooted ArduPilot sends at its SRn_
+        rates again, the intervals a station set gone), so what was found or asked before
+        may no longer hold. A request in flight is forgotten: its answer is not waited for."""
+        self.rate_settled = set()
+        self.rate_pending, self.rate_requests = None, 0
+        self.rate_since = {m: self.newest_of(m) for m in RATE_MESSAGES}
 
     @property
     def telemetry_time(self) -> float:
@@ -626,8 +646,8 @@ class VehicleControl:
                 if not tm.accepted:
                     self.reject("mavlink", f"vehicle {vehicle} refused the request for its GPS_GLOBAL_ORIGIN: "
                                            f"result {tm.result}")
-            elif tm.command == M.MAV_CMD_SET_MESSAGE_INTERVAL and vs.rate_pending:
-                self._on_rate_ack(vs, tm)
+            elif tm.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+                self._on_rate_ack(vs, tm, now)
             elif not tm.accepted:
                 if vs.own_change is not None and tm.command in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM):
                     vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
@@ -846,10 +866,18 @@ class VehicleControl:
         LOCAL_POSITION_NED and ATTITUDE) at ``telemetry_rate_hz`` with
         MAV_CMD_SET_MESSAGE_INTERVAL, each once it has sent RATE_SAMPLES of it, and only if
         it sends it slower than that (RATE_SLACK): a rate a ground station on the link asked
-        for is never lowered. Of a vehicle whose link is configuring, ready or
-        connected, whose clock was seen to go on, and that is the service's (never of one
-        an operator took over). The request goes again every ``command_retry`` s while its
-        COMMAND_ACKs have not come, at most RATE_REQUESTS times (:meth:`_on_rate_ack`)."""
+        for is never lowered, and one a station set back later is not fought over. Of a
+        vehicle whose link is configuring, ready or connected, whose clock was seen to go on,
+        and that is the service's (never of one an operator took over).
+
+        One request is in flight at a time: a COMMAND_ACK says which command it answers but
+        not which message, so an answer is the in-flight request's (:meth:`_on_rate_ack`),
+        and the next request goes ``command_retry`` s after it (a late answer to a re-sent
+        request then finds none in flight and is only counted). The vehicle's own samples
+        are the confirmation: a message seen at the rate since its request is settled without
+        its answer (a lost ack). Without either, the request goes again every
+        ``command_retry`` s, at most RATE_REQUESTS times. After a silence of the vehicle (a
+        boot, :meth:`VehicleState.rates_afresh`) every rate is measured and asked again."""
         rate = self.config.telemetry_rate_hz
         if rate <= 0:
             return
@@ -859,45 +887,57 @@ class VehicleControl:
                     or vs.control != Control.SERVICE or not vs.clock_checked \
                     or now - vs.rate_wall < self.config.command_retry:
                 continue
-            if vs.rate_pending:
-                if vs.rate_requests >= RATE_REQUESTS:   # no answer: asked enough (no retry storm)
-                    vs.rate_settled.update(vs.rate_pending)
-                    vs.rate_pending, vs.rate_requests = (), 0
-                    self.counters["vehicle.message_interval_unanswered"] += 1
-                    self.reject("mavlink", f"vehicle {vs.vehicle} did not answer SET_MESSAGE_INTERVAL "
-                                           f"({RATE_REQUESTS} times): its telemetry stays at its own rate")
+            m = vs.rate_pending
+            if m is not None:
+                every = vs.sent_every(m, vs.rate_since.get(m, -math.inf))
+                if every is not None and every <= interval * RATE_SLACK:
+                    # at the rate since it was asked: the answer was lost on the way
+                    vs.rate_settled.add(m)
+                    vs.rate_pending, vs.rate_requests, vs.rate_wall = None, 0, now
+                    self.counters["vehicle.message_interval_seen"] += 1
                     continue
-                slow = vs.rate_pending
+                if vs.rate_requests >= RATE_REQUESTS:   # no answer: asked enough (no retry storm)
+                    vs.rate_settled.add(m)
+                    vs.rate_pending, vs.rate_requests, vs.rate_wall = None, 0, now
+                    self.counters["vehicle.message_interval_unanswered"] += 1
+                    self.reject("mavlink", f"vehicle {vs.vehicle} did not answer SET_MESSAGE_INTERVAL of "
+                                           f"{M.mavlink_map[m].msgname} ({RATE_REQUESTS} times): it stays at its "
+                                           "own rate")
+                    continue
             else:
-                slow = []
-                for m in RATE_MESSAGES:
-                    every = None if m in vs.rate_settled else vs.sent_every(m)
+                for candidate in RATE_MESSAGES:
+                    every = None if candidate in vs.rate_settled \
+                        else vs.sent_every(candidate, vs.rate_since.get(candidate, -math.inf))
                     if every is None:   # settled, or its rate not known yet (none sent: none read)
                         continue
-                    if every > interval * RATE_SLACK:
-                        slow.append(m)
-                    else:
-                        vs.rate_settled.add(m)
+                    if every <= interval * RATE_SLACK:
+                        vs.rate_settled.add(candidate)
                         self.counters["vehicle.telemetry_rate_met"] += 1
-                if not slow:
+                    elif m is None:
+                        m = candidate
+                if m is None:
                     continue
-                slow = tuple(slow)
-            vs.rate_pending, vs.rate_requests, vs.rate_wall = slow, vs.rate_requests + 1, now
-            for m in slow:
-                self.counters["command.set_message_interval"] += 1
-                self._send_command(vs, MessageInterval(m, int(round(interval * 1e6))))
+                # what it sends after this request tells whether it took it
+                vs.rate_pending, vs.rate_requests, vs.rate_since[m] = m, 0, vs.newest_of(m)
+            vs.rate_requests, vs.rate_wall = vs.rate_requests + 1, now
+            self.counters["command.set_message_interval"] += 1
+            self._send_command(vs, MessageInterval(m, int(round(interval * 1e6))))
 
-    def _on_rate_ack(self, vs: VehicleState, ack: CommandAck) -> None:
-        """The COMMAND_ACK of one of the service's SET_MESSAGE_INTERVAL (:meth:`ask_telemetry_rates`;
-        the ack does not say of which message: they are answered in order). Counted by its
-        result (``vehicle.message_interval_accepted``, ``_unsupported``, ``_denied``, ...);
-        any but ACCEPTED refused on diagnostics with its name. UNSUPPORTED (ArduPilot before
-        4.0 has no such command) falls back to REQUEST_DATA_STREAM of the message's group,
-        once. Not asked again (a reboot takes the vehicle out of the mission for good)."""
-        msg_id, vs.rate_pending = vs.rate_pending[0], vs.rate_pending[1:]
+    def _on_rate_ack(self, vs: VehicleState, ack: CommandAck, now: float) -> None:
+        """A COMMAND_ACK of SET_MESSAGE_INTERVAL from the vehicle to the service: the answer
+        to the request in flight (:meth:`ask_telemetry_rates`), if there is one; else a late
+        answer to a request already settled (re-sent, or seen at its rate), counted
+        (``vehicle.message_interval_ack_unmatched``) and nothing more. Counted by its result
+        (``vehicle.message_interval_accepted``, ``_unsupported``, ``_denied``, ...); any but
+        ACCEPTED refused on diagnostics with the message's name. UNSUPPORTED (ArduPilot
+        before 4.0 has no such command) falls back to REQUEST_DATA_STREAM of the message's
+        group, once. Asked again only after a silence of the vehicle (its boot resets it)."""
+        msg_id = vs.rate_pending
+        if msg_id is None:
+            self.counters["vehicle.message_interval_ack_unmatched"] += 1
+            return
         vs.rate_settled.add(msg_id)
-        if not vs.rate_pending:
-            vs.rate_requests = 0
+        vs.rate_pending, vs.rate_requests, vs.rate_wall = None, 0, now
         result = M.enums["MAV_RESULT"][ack.result].name.removeprefix("MAV_RESULT_") \
             if ack.result in M.enums["MAV_RESULT"] else str(ack.result)
         self.counters[f"vehicle.message_interval_{result.lower()}"] += 1
@@ -926,6 +966,10 @@ class VehicleControl:
         # an autopilot is silent while it boots: only a heartbeat that arrived after a silence
         # can be its first (not one that came in its steady rhythm while the worker was stuck)
         silent = vs.hb_heard is None or arrived - vs.hb_heard > BOOT_SILENCE
+        if silent and vs.hb_heard is not None and (vs.rate_settled or vs.rate_pending is not None):
+            # maybe its boot: a rebooted ArduPilot is at its SRn_ rates again
+            vs.rates_afresh()
+            self.counters["vehicle.telemetry_rate_recheck"] += 1
         vs.hb_wall, vs.hb_heard = now, arrived
         if vs.origin_wall is None:
             vs.origin_wall = now
