@@ -310,6 +310,10 @@ class VehicleState:
     gate_expects_report: bool = False
     #: system -> arrival (clock s) of the vehicle's last MISSION_REQUEST to it
     mission_requests: dict = field(default_factory=dict)
+    #: (station, arrival clock s) of an accepted MISSION_ACK to another station that followed
+    #: no MISSION_REQUEST (a guided waypoint, or a clear of the plan) while the vehicle
+    #: reports its destination: the next report tells which (:meth:`VehicleControl._on_mission_ack`)
+    ack_unexplained: tuple[int, float] | None = None
     steps: int = 0
     last_bearing_time: float = -math.inf
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
@@ -736,17 +740,30 @@ class VehicleControl:
 
     def _on_mission_ack(self, vs: VehicleState, ack: MissionAck, now: float) -> None:
         """A MISSION_ACK the vehicle sent another system, arrived at ``now`` (clock s; its
-        MISSION_REQUESTs' arrivals are kept): accepting a mission item it never
-        asked for is a guided waypoint ("fly to here": MISSION_ITEM_INT current = 2, as
-        MAVProxy, Mission Planner and QGroundControl send it over their own link), a
-        takeover. The ack that ends a mission upload follows the vehicle's MISSION_REQUESTs
-        to that station and is none (AUTO, to fly it, shows in the heartbeat)."""
+        MISSION_REQUESTs' arrivals are kept). The ack that ends a mission upload follows the
+        vehicle's MISSION_REQUESTs to that station and is no takeover (AUTO, to fly it, shows
+        in the heartbeat). One accepted with no request before it answers either a guided
+        waypoint ("fly to here": MISSION_ITEM_INT current = 2, as MAVProxy, Mission Planner
+        and QGroundControl send it over their own link), a takeover, or a clear of the plan
+        (MISSION_CLEAR_ALL, MAVProxy's ``wp clear``; a MISSION_COUNT of 0), which changes
+        nothing the vehicle does in GUIDED. While it reports its destination (GUIDED, a report
+        within ``heartbeat_timeout`` s) the next report tells them apart: no target is sent
+        until it comes (the report gate), an operator's destination is a takeover, the
+        service's own a clear (:meth:`_on_reported_target`); no report in time is a takeover
+        (:meth:`_report_gate_open`). Without reports to tell, it is a takeover at once: where
+        it is not known, the human wins."""
         if not ack.for_other_than(self.config.system_id) or not ack.accepted \
                 or ack.mission_type != M.MAV_MISSION_TYPE_MISSION:
             return
         self.counters["mavlink.mission_ack_for_other"] += 1
         asked = vs.mission_requests.pop(ack.target_system, None)
         if asked is not None and now - asked <= self.config.heartbeat_timeout:
+            return
+        if self.config.target_reports and self._watching(vs) and vs.mode == GUIDED and vs.own_targets \
+                and vs.report_wall is not None and now - vs.report_wall <= self.config.heartbeat_timeout:
+            vs.ack_unexplained = (ack.target_system, now)
+            vs.report_gate = max(vs.report_gate or -math.inf, now + self.config.heartbeat_timeout)
+            self.counters["vehicle.mission_ack_unexplained"] += 1
             return
         self._taken_by_station(vs, f"system {ack.target_system} gave it a guided waypoint (MISSION_ACK accepted)")
 
@@ -775,6 +792,17 @@ class VehicleControl:
         if not (math.isfinite(x) and math.isfinite(y)):
             self.reject("mavlink", f"vehicle {vs.vehicle} reported a target that is not finite", publish=False)
             return
+        if vs.ack_unexplained is not None:   # the first report since a MISSION_ACK no request explains
+            station, vs.ack_unexplained = vs.ack_unexplained[0], None
+            if not vs.reports_own_target(x, y):
+                self._taken_by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted): it "
+                                           f"reports a guided target ({x:.2f}, {y:.2f}) m the service did not send")
+                return
+            # its destination is still the service's: the ack was a clear of its plan (or an
+            # upload of no items), the operator's to make; the vehicle stays the service's
+            self.counters["vehicle.mission_ack_no_waypoint"] += 1
+            log.info("vehicle %d: system %d changed its mission (MISSION_ACK accepted), its destination is still the "
+                     "service's: no takeover", vs.vehicle, station)
         if vs.reports_own_target(x, y):
             if vs.report_gate is not None:   # its destination is the service's: targets may go again
                 vs.report_gate = None
@@ -984,7 +1012,7 @@ class VehicleControl:
             # out of GUIDED/armed, the wait for its reported destination has nothing left to
             # tell: the next GUIDED is judged by its mode change (the service's own or an
             # operator's), and Rover enters GUIDED with no destination to report
-            vs.report_gate = None
+            vs.report_gate, vs.ack_unexplained = None, None
         # the change the service commanded itself (a stop's HOLD, a hold for bearings): only
         # the part it commanded (a HOLD is its own, a disarm with it is not)
         own_mode, own_disarm = False, False
@@ -1288,6 +1316,13 @@ class VehicleControl:
         if now < vs.report_gate:
             return False
         vs.report_gate = None
+        if vs.ack_unexplained is not None:
+            # a MISSION_ACK no request explains, and no report since to tell a guided waypoint
+            # from a clear of the plan: the human wins
+            station, vs.ack_unexplained, vs.resume_pending = vs.ack_unexplained[0], None, False
+            self._taken_by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted; no "
+                                       "destination reported since to tell it from a clear of its plan)")
+            return False
         if vs.gate_expects_report and (vs.report_wall is None or vs.back_wall is None
                                        or vs.report_wall < vs.back_wall):
             # no report at all from a vehicle that reported its destination before the outage:
@@ -1525,11 +1560,11 @@ class VehicleControl:
     def _operator_takeover(self, vs: VehicleState, reason: str) -> None:
         """A ground station took ``vs`` over: stop commanding it at once (journaled)."""
         if vs.control == Control.OPERATOR:
-            vs.report_gate = None   # an operator's: nothing to wait for (a resume of it is a human's word)
+            vs.report_gate, vs.ack_unexplained = None, None   # an operator's: nothing to wait for
             return
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason},
                             vehicle=vs.vehicle)
-        vs.report_gate = None
+        vs.report_gate, vs.ack_unexplained = None, None
         vs.control, vs.control_reason = Control.OPERATOR, reason
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
@@ -1542,7 +1577,7 @@ class VehicleControl:
                             vehicle=vs.vehicle)
         vs.handed_back()
         vs.forget_targets()   # the operator's destination stands until the service's next target
-        vs.report_gate = None   # a human handed it back: no wait from before overrules that
+        vs.report_gate, vs.ack_unexplained = None, None   # a human handed it back: no wait from before overrules that
         self.counters["vehicle.resumed"] += 1
         self._count_blind_afresh(vs, reason)
         if vs.link == Link.READY:

@@ -170,3 +170,55 @@ def test_with_target_reports_off_a_reported_destination_is_no_takeover_but_a_gui
             _send_goto(gcs, "mission-item", goal, sitl.rover.origin)
             wait_until(lambda: vs.control == "paused-by-operator", 1.0)
         assert vs.control == "paused-by-operator" and "MISSION_ACK accepted" in vs.control_reason
+
+
+@pytest.mark.parametrize("then", ["own", "other", "none"])
+def test_an_unasked_mission_ack_while_the_vehicle_reports_its_destination_is_judged_by_the_next_report(
+        tmp_path, then):
+    """An accepted MISSION_ACK with no MISSION_REQUEST before it answers a guided waypoint or a
+    clear of the plan (``wp clear``). While the vehicle reports its destination, no target
+    goes until its next report: the service's own destination is a clear (no takeover, the
+    mission goes on), another one the operator's guided waypoint, and none within
+    ``heartbeat_timeout`` s a takeover too (the human wins where it is not known)."""
+    from test_faults_reboot import Rovers
+
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        core, vs, mav = rig.core, rig.core.vehicles[1], rig.mav[1]
+        for _ in range(3):
+            rig.step(1)
+            rig.report(1)
+        targets = lambda: rig.sent_to(1).count("SET_POSITION_TARGET_LOCAL_NED")  # noqa: E731
+        rig.msg(1, mav.mission_ack_encode(255, 190, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION))
+        assert vs.control == "service" and core.counters["vehicle.mission_ack_unexplained"] == 1
+        sent = targets()
+        rig.step(1)   # its bearing completes the step; the next target waits for the report
+        assert targets() == sent
+        if then == "own":
+            rig.report(1)
+            assert vs.control == "service" and core.counters["vehicle.mission_ack_no_waypoint"] == 1
+            assert targets() == sent + 1   # the target held back goes now
+            last = [m for v, m in rig.out.sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"][-1]
+            rig.pos[1] = (float(last.x), float(last.y))   # it drives there: the mission goes on
+            rig.step(1)
+            assert targets() == sent + 2 and vs.control == "service"
+        elif then == "other":
+            x, y = rig.pos[1]
+            rig.msg(1, mav.position_target_local_ned_encode(rig.t_ms[1], 1, 3580, x + 1.0, y, 0, 0, 0, 0, 0, 0, 0,
+                                                            0, 0))
+            assert vs.control == "paused-by-operator"
+            assert vs.control_reason.startswith("system 255 gave it a guided waypoint (MISSION_ACK accepted): it "
+                                                "reports a guided target"), vs.control_reason
+        else:
+            rig.now += rig.config.heartbeat_timeout / 2
+            rig.heartbeat(1)
+            rig.core.tick(rig.now)
+            assert vs.control == "service" and targets() == sent
+            rig.now += rig.config.heartbeat_timeout / 2 + 0.1
+            rig.heartbeat(1)
+            rig.core.tick(rig.now)
+            assert vs.control == "paused-by-operator" and "no destination reported since" in vs.control_reason
+        if then != "own":
+            assert targets() == sent and "vehicle.mission_ack_no_waypoint" not in core.counters
+    finally:
+        rig.journal.close()

@@ -5,6 +5,7 @@ answers it (sim/mission.py), and AUTO flying it.
   MAVProxy's UDP link too): ``wp load`` of a small file completes (MISSION_ACK accepted) and
   is no takeover; ``wp list`` reads the plan back; ``mode AUTO`` is the operator's, the
   service yields at once and sends nothing while the rover flies the plan to its end.
+  ``wp clear`` (its ack follows no request, as a guided waypoint's) is no takeover either.
 - In process, each message packed and parsed by pymavlink's codec: requests re-sent, an
   item out of sequence, another station's upload refused, a stalled upload cancelled,
   a download (MISSION_REQUEST too), a clear, AUTO refused without a plan."""
@@ -19,7 +20,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from conftest import wait_until
-from robustloc.sim.ardupilot import AUTO, HOLD
+from robustloc.sim.ardupilot import AUTO, GUIDED, HOLD
 from robustloc.service.daemon import Service
 from robustloc.sim import mission as mission_module
 from robustloc.sim.protocol import Rover
@@ -82,6 +83,43 @@ def test_mavproxy_uploads_a_plan_lists_it_and_its_auto_takes_the_rover_from_the_
                 assert sitl.state().mode == AUTO and not sitl.state().moving
                 time.sleep(0.05)
             assert _commands(svc) == sent and vs.steps == steps and vs.control == "paused-by-operator"
+        sitl.stop()
+    finally:
+        _close(proc, pair)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_mavproxys_wp_clear_beside_a_guided_mission_is_no_takeover(tmp_path):
+    """``wp clear`` (MISSION_CLEAR_ALL) while the service drives the rover in GUIDED: the
+    rover's accepted MISSION_ACK follows no MISSION_REQUEST, as a guided waypoint's does, but
+    the rover goes on to the service's target (its reported destination says so): the plan
+    is the operator's to change, the vehicle stays the service's."""
+    pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=12, modules="mode,arm,cmdlong,misc,wp")
+    plan = tmp_path / "plan.txt"
+    _plan_file(plan)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs = svc.core.vehicles[1]
+            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: vs.steps >= 2, 30), "the mission did not start"
+            _say(proc, f"wp load {plan}")
+            assert out.wait_for("Got MISSION_ACK: TYPE_MISSION: ACCEPTED", 20), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: sitl.rover.mission.present(), 10)
+            # the clear is told from a guided waypoint by the rover's reported destination: first
+            # the service has heard one (on a loaded machine none may have come yet after two steps)
+            assert wait_until(lambda: vs.report_wall is not None and svc.core.clock() - vs.report_wall < 1.0, 20)
+            acks = svc.core.counters["mavlink.mission_ack_for_other"]
+            _say(proc, "wp clear")
+            assert wait_until(lambda: not sitl.rover.mission.items, 10), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: svc.core.counters["mavlink.mission_ack_for_other"] > acks, 10)
+            steps = vs.steps
+            assert wait_until(lambda: vs.steps >= steps + 2, 30), (vs.control, vs.control_reason)
+            assert vs.control == "service", vs.control_reason
+            assert svc.core.counters["vehicle.paused_by_operator"] == 0
+            assert svc.core.counters["vehicle.mission_ack_unexplained"] >= 1
+            assert svc.core.counters["vehicle.mission_ack_no_waypoint"] >= 1
+            assert sitl.state().mode == GUIDED and sitl.state().armed
         sitl.stop()
     finally:
         _close(proc, pair)
