@@ -27,8 +27,20 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 UPLOAD_TIMEOUT = 8.0    # s without an item: the upload is cancelled (ArduPilot's upload_timeout_ms)
 REQUEST_RESEND = 1.0    # s without the requested item: asked for again
 MAX_ITEMS = 700         # items the plan holds (ArduPilot SITL's storage holds about this many)
-#: the commands AUTO drives to (the others are kept and reported, and skipped)
+#: the commands AUTO drives to (the others are kept and reported, and run or skipped:
+#: :data:`ROVER_DO_COMMANDS`, :data:`ROVER_UNSIMULATED`)
 NAV_COMMANDS = (M.MAV_CMD_NAV_WAYPOINT,)
+#: Rover's do commands (Rover/mode_auto.cpp ``start_command``): done at once, the plan goes
+#: on; of them DO_CHANGE_SPEED changes the SITL's speed, the others change nothing it models
+ROVER_DO_COMMANDS = (M.MAV_CMD_DO_CHANGE_SPEED, M.MAV_CMD_DO_SET_HOME, M.MAV_CMD_DO_SET_ROI,
+                     M.MAV_CMD_DO_SET_REVERSE, M.MAV_CMD_DO_GUIDED_LIMITS, M.MAV_CMD_DO_SET_CAM_TRIGG_DIST,
+                     M.MAV_CMD_DO_FENCE_ENABLE)
+#: Rover's other AUTO commands, which the SITL does not simulate (loiters, circles, delays,
+#: guided hand-over, heading and speed): passed over with a STATUSTEXT saying so; every other
+#: command is one Rover's AUTO does not know: "Skipping invalid cmd #<id>", as Rover says
+ROVER_UNSIMULATED = (M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_TURNS,
+                     M.MAV_CMD_NAV_GUIDED_ENABLE, M.MAV_CMD_NAV_SET_YAW_SPEED, M.MAV_CMD_NAV_DELAY,
+                     M.MAV_CMD_CONDITION_DELAY, M.MAV_CMD_CONDITION_DISTANCE)
 _GLOBAL_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_INT,
                   M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT,
                   M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)

@@ -34,7 +34,7 @@ from robustloc.graphs.models import BEARING_NOISE_KINDS, BearingNoise, MotionNoi
 from robustloc.sim import telemetry
 from robustloc.sim.ardupilot import (MAX_TARGET_M, SAME_TARGET_M, MODES, POSITION_ONLY_MASK, STREAM_PARAMS, STREAMABLE, FailsafeAction,
                                      Mode)
-from robustloc.sim.mission import NAV_COMMANDS, MissionProtocol
+from robustloc.sim.mission import NAV_COMMANDS, ROVER_DO_COMMANDS, ROVER_UNSIMULATED, MissionProtocol
 from robustloc.sim.params import Param, ParamTable, default_params, param_name, param_value_message
 from robustloc.sim.rover import Leg, LegKind, RoverMotion
 from robustloc.sim.scenarios import Scenario
@@ -313,13 +313,14 @@ class Rover(RoverMotion):
 
     def _fly_plan(self, wall: float) -> None:
         """AUTO, armed and stopped: drive to the plan's next waypoint from :attr:`mission_seq`
-        (items that are not NAV_COMMANDS are passed over), MISSION_CURRENT naming it; after
-        the last, "Mission Complete" and the rover stays where it is, in AUTO."""
+        (a NAV_WAYPOINT in a global frame; a NAV_RETURN_TO_LAUNCH drives home), MISSION_CURRENT
+        naming it; the items before it are run or passed over as Rover's AUTO does
+        (:meth:`_run_item`); after the last, "Mission Complete" and the rover stays where it
+        is, in AUTO."""
         if self.mode != Mode.AUTO or not self.armed or self.leg is not None:
             return
         items = self.mission.items
-        while self.mission_seq < len(items) and (items[self.mission_seq].command not in NAV_COMMANDS
-                                                 or items[self.mission_seq].lat_lon is None):
+        while self.mission_seq < len(items) and not self._run_item(items[self.mission_seq]):
             self.mission_seq += 1
         if self.mission_seq >= len(items):
             if self.mission_seq == len(items):   # said once, at the end
@@ -327,13 +328,35 @@ class Rover(RoverMotion):
                 self.text(M.MAV_SEVERITY_INFO, "Mission Complete")
             return
         self._send(self._mav.mission_current_encode(self.mission_seq))
-        target = telemetry.north_east(*items[self.mission_seq].lat_lon, self.origin)
+        item = items[self.mission_seq]
+        target = self.home.copy() if item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH \
+            else telemetry.north_east(*item.lat_lon, self.origin)
         if float(np.max(np.abs(target))) > MAX_TARGET_M:   # no valid lat/lng: passed over
             self.mission_seq += 1
             self._fly_plan(wall)
         elif self._start_leg(target, LegKind.AUTO).duration_us == 0:
             self.finish_leg()
             self._arrived(wall)
+
+    def _run_item(self, item: Any) -> bool:
+        """True for an item AUTO drives to (a NAV_WAYPOINT with a global position, a
+        NAV_RETURN_TO_LAUNCH); any other is done or passed over here, as Rover's AUTO does
+        (Rover/mode_auto.cpp): a do command at once (DO_CHANGE_SPEED sets the speed), one it
+        does not know with "Skipping invalid cmd #<id>"; a loiter, delay or other command of
+        Rover's that the SITL does not simulate with a STATUSTEXT saying so."""
+        if item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return True
+        if item.command in NAV_COMMANDS:
+            return item.lat_lon is not None
+        if item.command == M.MAV_CMD_DO_CHANGE_SPEED:
+            speed = item.params[1]
+            if math.isfinite(speed) and 0 < speed <= self.params.get("CRUISE_SPEED").maximum:
+                self.speed_override = float(speed)
+        elif item.command in ROVER_UNSIMULATED:
+            self.text(M.MAV_SEVERITY_WARNING, f"SITL: cmd #{item.command} not simulated, skipped")
+        elif item.command not in ROVER_DO_COMMANDS:
+            self.text(M.MAV_SEVERITY_WARNING, f"Skipping invalid cmd #{item.command}")
+        return False
 
     def bearing_noise(self) -> BearingNoise:
         """The goniometer's error model from the SIM_BRG_* parameters."""

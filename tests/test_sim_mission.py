@@ -8,7 +8,8 @@ answers it (sim/mission.py), and AUTO flying it.
   ``wp clear`` (its ack follows no request, as a guided waypoint's) is no takeover either.
 - In process, each message packed and parsed by pymavlink's codec: requests re-sent, an
   item out of sequence, another station's upload refused, a stalled upload cancelled,
-  a download (MISSION_REQUEST too), a clear, AUTO refused without a plan."""
+  a download (MISSION_REQUEST too), a clear, AUTO refused without a plan; AUTO runs or
+  skips the items that are not waypoints as Rover's does."""
 
 from __future__ import annotations
 
@@ -223,3 +224,47 @@ def test_the_mission_protocol_as_ardupilot_answers_it():
 
     _give(rover, gcs, gcs.mission_clear_all_encode(1, 1, M.MAV_MISSION_TYPE_MISSION), 50.0)
     assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_ACCEPTED and not rover.mission.present()
+
+
+def test_auto_runs_or_skips_the_other_items_as_rovers_auto_does():
+    """A plan with more than waypoints (Rover/mode_auto.cpp): DO_CHANGE_SPEED sets the
+    speed of the legs after it, a command Rover's AUTO does not know (NAV_TAKEOFF) is passed
+    over with "Skipping invalid cmd #22", one the SITL does not simulate (NAV_LOITER_TIME)
+    with a STATUSTEXT saying so, a frame with no position is passed over, and
+    NAV_RETURN_TO_LAUNCH drives home; MISSION_CURRENT and MISSION_ITEM_REACHED name only the
+    items driven to."""
+    rover, wire = Rover(PAPER, seed=1), _Wire()
+    rover.transports.append(wire)
+    rover.start(0.0)
+    gcs = _station()
+    wp = latlon(np.array(WAYPOINTS[0]), rover.origin)
+
+    def item(seq, command, params=(0, 0, 0, 0), at=(0.0, 0.0), frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+        return gcs.mission_item_int_encode(1, 1, seq, frame, command, 0, 1, *params, round(at[0] * 1e7),
+                                           round(at[1] * 1e7), 0.0, M.MAV_MISSION_TYPE_MISSION)
+
+    plan = [item(0, M.MAV_CMD_NAV_WAYPOINT, at=wp),
+            item(1, M.MAV_CMD_DO_CHANGE_SPEED, (1, 0.3, -1, 0)),
+            item(2, M.MAV_CMD_NAV_TAKEOFF, at=wp),
+            item(3, M.MAV_CMD_NAV_LOITER_TIME, (5, 0, 0, 0), at=wp),
+            item(4, M.MAV_CMD_NAV_WAYPOINT, at=(0, 0), frame=M.MAV_FRAME_LOCAL_NED),
+            item(5, M.MAV_CMD_NAV_WAYPOINT, at=wp),
+            item(6, M.MAV_CMD_NAV_RETURN_TO_LAUNCH)]
+    _give(rover, gcs, gcs.mission_count_encode(1, 1, len(plan), M.MAV_MISSION_TYPE_MISSION), 1.0)
+    for k, msg in enumerate(plan):
+        _give(rover, gcs, msg, 1.1 + 0.01 * k)
+    assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_ACCEPTED and len(rover.mission.items) == 7
+    assert rover.speed_override is None
+    assert rover.set_mode(AUTO) and rover.arm(True)
+    assert rover.busy and rover.speed_override == pytest.approx(0.3)
+    assert rover.leg.duration_us == pytest.approx(1e6 * math.dist(rover.home, WAYPOINTS[0]) / 0.3, rel=0.05)
+    for _ in range(100_000):
+        if not rover.busy:
+            break
+        rover.advance(10_000, 40.0)
+    assert [r.seq for r in wire.of("MISSION_CURRENT")] == [5, 6]
+    assert [r.seq for r in wire.of("MISSION_ITEM_REACHED")] == [5, 6]
+    assert rover.belief == pytest.approx(rover.home, abs=0.012)   # home again, where it started
+    texts = [t.text if isinstance(t.text, str) else t.text.decode("latin-1") for t in wire.of("STATUSTEXT")]
+    assert "Skipping invalid cmd #22" in texts and "SITL: cmd #19 not simulated, skipped" in texts, texts
+    assert texts[-1] == "Mission Complete", texts
