@@ -43,6 +43,17 @@ def _plan_file(path, origin=DEFAULT_ORIGIN) -> list[tuple[float, float]]:
     return points
 
 
+def _load_beside_the_mission(svc: Service, proc, out, plan):
+    """Once MAVProxy sees the rover and the service has made two steps, ``wp load plan``
+    until its MISSION_ACK; returns the vehicle's state in the service."""
+    vs = svc.core.vehicles[1]
+    assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+    assert wait_until(lambda: vs.steps >= 2, 30), "the mission did not start"
+    _say(proc, f"wp load {plan}")
+    assert out.wait_for("Got MISSION_ACK: TYPE_MISSION: ACCEPTED", 20), "\n".join(out.lines[-20:])
+    return vs
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
 def test_mavproxy_uploads_a_plan_lists_it_and_its_auto_takes_the_rover_from_the_service(tmp_path):
@@ -51,11 +62,7 @@ def test_mavproxy_uploads_a_plan_lists_it_and_its_auto_takes_the_rover_from_the_
     points = _plan_file(plan)
     try:
         with Service(config, session=pair.a) as svc, sitl:
-            vs = svc.core.vehicles[1]
-            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
-            assert wait_until(lambda: vs.steps >= 2, 30), "the mission did not start"
-            _say(proc, f"wp load {plan}")
-            assert out.wait_for("Got MISSION_ACK: TYPE_MISSION: ACCEPTED", 20), "\n".join(out.lines[-20:])
+            vs = _load_beside_the_mission(svc, proc, out, plan)
             assert any("Loaded 3 waypoint" in line for line in out.lines), "\n".join(out.lines[-20:])
             assert sitl.rover.mission.present() and len(sitl.rover.mission.items) == 3
             # the upload changes nothing the rover does: no takeover, the mission goes on
@@ -101,11 +108,7 @@ def test_mavproxys_wp_clear_beside_a_guided_mission_is_no_takeover(tmp_path):
     _plan_file(plan)
     try:
         with Service(config, session=pair.a) as svc, sitl:
-            vs = svc.core.vehicles[1]
-            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
-            assert wait_until(lambda: vs.steps >= 2, 30), "the mission did not start"
-            _say(proc, f"wp load {plan}")
-            assert out.wait_for("Got MISSION_ACK: TYPE_MISSION: ACCEPTED", 20), "\n".join(out.lines[-20:])
+            vs = _load_beside_the_mission(svc, proc, out, plan)
             assert wait_until(lambda: sitl.rover.mission.present(), 10)
             # the clear is told from a guided waypoint by the rover's reported destination: first
             # the service has heard one (on a loaded machine none may have come yet after two steps)
