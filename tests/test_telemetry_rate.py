@@ -34,6 +34,7 @@ from robustloc.errors import ConfigError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.vehicles import RATE_REQUESTS, RATE_SAMPLES
+from robustloc.sim.ardupilot import GUIDED, MANUAL
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 from robustloc.sim.transports import ZenohTransport
 
@@ -200,13 +201,14 @@ def _station_interval(station, msg_id: int) -> int:
 class SlowRover(Rovers):
     """One vehicle whose position and ATTITUDE come at 1 Hz, on a clock the test moves."""
 
-    def second(self, hz: int = 1) -> None:
-        """One second of the vehicle: a heartbeat, and its position and ATTITUDE ``hz`` times."""
+    def second(self, hz: int = 1, mode: int = GUIDED, armed: bool = True) -> None:
+        """One second of the vehicle: a heartbeat (``mode``, ``armed``), and its position and
+        ATTITUDE ``hz`` times."""
         for _ in range(hz):
             self.t_ms[1] += 1000 // hz
             self.now += 1.0 / hz
             if _ == 0:
-                self.heartbeat(1)
+                self.heartbeat(1, mode, armed)
             self.position(1)
             self.msg(1, self.mav[1].attitude_encode(self.t_ms[1], 0, 0, 0.5, 0, 0, 0))
             self.core.tick(self.now)
@@ -376,6 +378,30 @@ def test_zero_asks_for_nothing(tmp_path):
             rig.second()
         assert rig.asked() == [] and "command.set_message_interval" not in rig.core.counters
         assert rig.core.vehicles[1].sent_every(POS) == pytest.approx(1.0)
+    finally:
+        rig.journal.close()
+
+
+def test_a_reboot_taken_for_its_operators_is_asked_its_rates_once_handed_back(tmp_path):
+    """Rebooted unseen while the mission runs (back after a silence, MANUAL and disarmed, its
+    clock past the old one): its operator's, so nothing is asked of it, not even its rate;
+    once a resume hands it back, the rates its fresh samples show (1 Hz) are asked again."""
+    rig = _slow(tmp_path)
+    try:
+        rig.ack(M.MAV_RESULT_ACCEPTED)
+        rig.second()
+        rig.ack(M.MAV_RESULT_ACCEPTED)
+        assert rig.asked_for() == [POS, ATT] and rig.core.mission == "running"
+        rig.now += 5.0
+        rig.t_ms[1] += 20_000
+        vs = rig.core.vehicles[1]
+        for _ in range(2 * RATE_SAMPLES):
+            rig.second(mode=MANUAL, armed=False)
+        assert vs.control == "paused-by-operator" and vs.link != "rebooted", (vs.control, vs.link)
+        assert rig.asked_for() == [POS, ATT]          # an operator's: nothing asked
+        rig.core.release_operator(vs, rig.now, "resume request for vehicle 1")
+        rig.second()
+        assert rig.asked_for() == [POS, ATT, POS]
     finally:
         rig.journal.close()
 
