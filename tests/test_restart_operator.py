@@ -7,13 +7,19 @@ vehicle alone. The same over the SITL rover, Zenoh and UDP: tests/test_restart_o
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL
+from robustloc.bridges.messages import Bearing
 from robustloc.errors import ConfigError
+from robustloc.graphs.policy import knowledge_from_estimator, next_heading, parse_rule
 from robustloc.service.journal import Journal
-from test_faults_reboot import Rovers
+from test_faults_reboot import Rovers, _frame
 
 
 def _driven(tmp_path, vehicles=(1,), steps: int = 4, **cfg) -> Rovers:
@@ -43,6 +49,27 @@ def _heard(rig: Rovers, v: int, mode: int, armed: bool, seconds: float = 5.0) ->
         rig.position(v)
         rig.now += 0.5
         rig.core.tick(rig.now)
+
+
+def rule_headings_from_where_it_is(core, vs) -> tuple[float, float]:
+    """The heading (rad) the service's decision rule gives ``vs`` now scored from where its
+    newest telemetry sample puts it (the estimator's latest pose of it plus the drive its
+    odometry shows since that pose), and the one scored from that pose itself."""
+    c, sc = core.config, core.mission_model
+    rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
+    # the belief of the estimator's latest pose of it (a bearing staged for the coming update
+    # may have added a newer pose the estimator does not have yet)
+    k = len(core.est.tracks[vs.vehicle].poses) - 1
+    at = vs.pose_beliefs[k - (len(vs.pose_times) - len(vs.pose_beliefs))]
+    pending = [o.target for o in core.vehicles.values()
+               if o is not vs and o.target is not None and o.phase in ("moving", "awaiting-bearing")]
+    know = knowledge_from_estimator(core.est, core.snapshot, vs.vehicle, rule, step=core._step(),
+                                    motion=sc.motion_noise, bearing_std=sc.bearing_std,
+                                    model_sigma=sc.model_sigma, pending=pending,
+                                    steps_left=max(c.max_steps - vs.steps, 1) if c.max_steps else None)
+    here = know.current + np.array(vs.telemetry[-1][1:]) - np.array(at)
+    return (next_heading(dataclasses.replace(know, current=here), rule).heading,
+            next_heading(know, rule).heading)
 
 
 def _modes_sent(rig: Rovers, v: int) -> list[tuple[int, float]]:
@@ -171,6 +198,56 @@ def test_a_pilots_change_after_a_lost_link_is_the_operators_whatever_auto_resume
         rig.journal.close()
 
 
+@pytest.mark.parametrize("hold_after,taken_after,own", [
+    # the worker stalls right after the heartbeat that brings the link back arrived, then takes
+    # it and what queued meanwhile at once: a HOLD that arrived past the window is an operator's
+    ("past", "stall", False),
+    # the HOLD arrived within the window but a stalled worker takes it past it: the own failsafe
+    ("within", "stall_after", True),
+    ("within", "at_once", True),
+    ("past", "at_once", False),
+])
+def test_the_own_failsafe_window_counts_from_the_heartbeats_arrivals_not_from_a_stalled_worker(
+        tmp_path, hold_after, taken_after, own):
+    """``auto_resume_after_own_failsafe``: a failsafe's HOLD (armed) is the vehicle's own only
+    within 2 x heartbeat_timeout s of the heartbeat that brought its link back, counted between
+    the two heartbeats' arrivals (the transport's stamps), not between when a worker that
+    stalled took them."""
+    rig = _driven(tmp_path, auto_resume_after_own_failsafe=True)
+    try:
+        vs, window = rig.core.vehicles[1], 2.0 * rig.config.heartbeat_timeout
+        rig.now += 10.0
+        rig.core.tick(rig.now)
+        assert vs.link == "lost"
+
+        def heartbeat(mode: int, arrived: float) -> None:
+            m = rig.mav[1].heartbeat_encode(10, 3, 1 | 128, mode, 4)
+            rig.core.handle_mavlink(1, _frame(rig, 1, m), rig.now, arrived=arrived)
+
+        t0 = rig.now   # the heartbeat that brings the link back arrives; 1 Hz after it
+        hold_at = t0 + (window + 1.0 if hold_after == "past" else window - 1.0)
+        arrivals = [t0 + k for k in range(int(hold_at - t0))]
+        if taken_after != "stall":   # each taken as it comes, up to the HOLD
+            for a in arrivals:
+                rig.now = a
+                heartbeat(GUIDED, a)
+            arrivals = []
+        rig.now = hold_at + (window + 2.0 if taken_after == "stall_after" else 0.0)
+        if taken_after == "stall":
+            rig.now = hold_at + 0.5   # all of them at once, the first window + 1.5 s late
+        for a in arrivals:
+            heartbeat(GUIDED, a)
+        assert vs.link == "configuring" and vs.control == "service"
+        heartbeat(HOLD, hold_at)
+        assert (vs.control == "service") == own, (vs.control, vs.control_reason, vs.back_wall, t0)
+        if not own:
+            # no longer "while its link was lost": the link had been back for longer than the window
+            assert vs.control_reason == "left GUIDED/armed (mode 4, armed True) without a command of the service", \
+                vs.control_reason
+    finally:
+        rig.journal.close()
+
+
 @pytest.mark.parametrize("mode,armed,taken", [(MANUAL, True, False), (HOLD, True, False), (MANUAL, False, True),
                                               (HOLD, False, True), (GUIDED, True, True)])
 def test_a_vehicle_armed_in_a_pilots_mode_when_first_heard_is_its_operators(tmp_path, mode, armed, taken):
@@ -267,6 +344,54 @@ def test_in_a_fleet_the_rebooted_vehicle_stays_out_after_a_restart_and_the_other
         assert [m for v, m in again.out.sent if v == 2] == []
     finally:
         again.journal.close()
+
+
+@pytest.mark.parametrize("taken", ["before", "after"])
+def test_a_bearing_taken_while_the_operator_has_the_vehicle_is_kept_and_completes_no_step(tmp_path, taken):
+    """The vehicle arrives at the service's target and its operator takes it (MANUAL) before
+    the step's bearing came. A bearing taken by then (its time at the takeover: the step's,
+    delivered late) completes the step; one taken after it is kept (journaled, in the
+    estimate) but completes nothing: the operator may have driven it off, and no step is the
+    operator's. Either way nothing is sent to it, and the resume plans from where it is."""
+    rig = _driven(tmp_path)
+    try:
+        vs, c = rig.core.vehicles[1], rig.core.counters
+        rig.t_ms[1] += 100
+        rig.now += 0.05
+        rig.position(1)   # at the target
+        assert vs.phase == "awaiting-bearing"
+        arrived_ms, steps, used = rig.t_ms[1], vs.steps, vs.bearings_used
+        rig.heartbeat(1, MANUAL, True)
+        assert vs.control == "paused-by-operator", vs.control_reason
+        if taken == "after":   # the operator drove it 3 m off, where the sensor took a bearing
+            rig.pos[1] = (rig.pos[1][0] + 3.0, rig.pos[1][1])
+            for _ in range(4):
+                rig.t_ms[1] += 250
+                rig.now += 0.25
+                rig.position(1)
+                rig.core.tick(rig.now)
+        sent = len(rig.out.sent)
+        t = (arrived_ms if taken == "before" else rig.t_ms[1]) / 1000
+        x, y = vs.belief_at(t)
+        rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=math.atan2(1 - y, -x), frame="world",
+                                                   sigma=0.1).to_bytes(), rig.now)
+        rig.core.tick(rig.now)
+        assert vs.bearings_used == used + 1 and c["bearing.accepted"] == used + 1   # kept, whoever had it
+        with Journal(rig.config.journal) as j:
+            completes = [e.payload["completes_step"] for e in j.events(("bearing",))][-1]
+        assert completes == (taken == "before") and vs.steps == steps + (taken == "before")
+        assert vs.phase == ("idle" if taken == "before" else "awaiting-bearing"), vs.phase
+        assert rig.out.sent[sent:] == []   # nothing to the operator's vehicle
+        assert rig.core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
+        assert (vs.phase, vs.target, vs.steps) == ("idle", None, steps + (taken == "before"))   # the step given up
+        _heard(rig, 1, MANUAL, True, seconds=1.0)   # its clock goes on: GUIDED asked
+        assert SET_GUIDED in _modes_sent(rig, 1)[-1:]
+        _heard(rig, 1, GUIDED, True, seconds=1.0)   # its GUIDED shows: planned from where it is
+        assert vs.phase == "moving" and vs.steps == steps + (taken == "before"), (vs.phase, vs.control_reason)
+        step = rig.core.mission_model.step
+        assert math.dist(vs.target, rig.pos[1]) == pytest.approx(step, abs=1e-5)
+    finally:
+        rig.journal.close()
 
 
 def test_resume_with_a_vehicle_hands_back_that_vehicle_alone(tmp_path):
@@ -544,7 +669,7 @@ def test_a_vehicle_handed_back_mid_move_is_planned_from_where_its_operator_left_
     elsewhere; the hand-back gives that move up (the target was planned from where the
     vehicle was), as the journal read back after a restart does: no target re-sent, the next
     plan starts where the operator left it; the restored state says what the live one says."""
-    rig = _driven(tmp_path)
+    rig = _driven(tmp_path, steps=30)   # the source estimated: the rule plans (no fallback)
     vs = rig.core.vehicles[1]
     assert vs.phase == "moving" and vs.target is not None
     old = vs.target
@@ -564,6 +689,14 @@ def test_a_vehicle_handed_back_mid_move_is_planned_from_where_its_operator_left_
         x, y = again.pos[1]
         step = again.core.mission_model.step
         assert abs(((restored.target[0] - x) ** 2 + (restored.target[1] - y) ** 2) ** 0.5 - step) < 1e-6
+        # and in the plan's direction from there, the direction the rule scores best from where
+        # the vehicle is (no bearing was taken there: the estimator's latest pose is 10 m behind)
+        _t, tx, ty = restored.telemetry[-1]   # where it is (float32 on the wire)
+        assert math.atan2(restored.target[1] - ty, restored.target[0] - tx) == \
+            pytest.approx(restored.heading, abs=1e-6)
+        from_there, from_pose = rule_headings_from_where_it_is(again.core, restored)
+        assert restored.heading == pytest.approx(from_there, abs=1e-9), (restored.heading, from_there, from_pose)
+        assert abs(math.remainder(from_there - from_pose, math.tau)) > 0.1   # the test tells the two apart
         assert again.core.counters["command.target_resent"] == 0 and rig.core.counters["command.target_resent"] == \
             resent
     finally:
