@@ -5,9 +5,11 @@ answers it (sim/mission.py), and AUTO flying it.
   MAVProxy's UDP link too): ``wp load`` of a small file completes (MISSION_ACK accepted) and
   is no takeover; ``wp list`` reads the plan back; ``mode AUTO`` is the operator's, the
   service yields at once and sends nothing while the rover flies the plan to its end.
+  ``wp clear`` (its ack follows no request, as a guided waypoint's) is no takeover either.
 - In process, each message packed and parsed by pymavlink's codec: requests re-sent, an
   item out of sequence, another station's upload refused, a stalled upload cancelled,
-  a download (MISSION_REQUEST too), a clear, AUTO refused without a plan."""
+  a download (MISSION_REQUEST too), a clear, AUTO refused without a plan; AUTO runs or
+  skips the items that are not waypoints as Rover's does."""
 
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from conftest import wait_until
-from robustloc.sim.ardupilot import AUTO, HOLD
+from robustloc.sim.ardupilot import AUTO, GUIDED, HOLD
 from robustloc.service.daemon import Service
 from robustloc.sim import mission as mission_module
 from robustloc.sim.protocol import Rover
@@ -41,6 +43,17 @@ def _plan_file(path, origin=DEFAULT_ORIGIN) -> list[tuple[float, float]]:
     return points
 
 
+def _load_beside_the_mission(svc: Service, proc, out, plan):
+    """Once MAVProxy sees the rover and the service has made two steps, ``wp load plan``
+    until its MISSION_ACK; returns the vehicle's state in the service."""
+    vs = svc.core.vehicles[1]
+    assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+    assert wait_until(lambda: vs.steps >= 2, 30), "the mission did not start"
+    _say(proc, f"wp load {plan}")
+    assert out.wait_for("Got MISSION_ACK: TYPE_MISSION: ACCEPTED", 20), "\n".join(out.lines[-20:])
+    return vs
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
 def test_mavproxy_uploads_a_plan_lists_it_and_its_auto_takes_the_rover_from_the_service(tmp_path):
@@ -49,11 +62,7 @@ def test_mavproxy_uploads_a_plan_lists_it_and_its_auto_takes_the_rover_from_the_
     points = _plan_file(plan)
     try:
         with Service(config, session=pair.a) as svc, sitl:
-            vs = svc.core.vehicles[1]
-            assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
-            assert wait_until(lambda: vs.steps >= 2, 30), "the mission did not start"
-            _say(proc, f"wp load {plan}")
-            assert out.wait_for("Got MISSION_ACK: TYPE_MISSION: ACCEPTED", 20), "\n".join(out.lines[-20:])
+            vs = _load_beside_the_mission(svc, proc, out, plan)
             assert any("Loaded 3 waypoint" in line for line in out.lines), "\n".join(out.lines[-20:])
             assert sitl.rover.mission.present() and len(sitl.rover.mission.items) == 3
             # the upload changes nothing the rover does: no takeover, the mission goes on
@@ -82,6 +91,39 @@ def test_mavproxy_uploads_a_plan_lists_it_and_its_auto_takes_the_rover_from_the_
                 assert sitl.state().mode == AUTO and not sitl.state().moving
                 time.sleep(0.05)
             assert _commands(svc) == sent and vs.steps == steps and vs.control == "paused-by-operator"
+        sitl.stop()
+    finally:
+        _close(proc, pair)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_mavproxys_wp_clear_beside_a_guided_mission_is_no_takeover(tmp_path):
+    """``wp clear`` (MISSION_CLEAR_ALL) while the service drives the rover in GUIDED: the
+    rover's accepted MISSION_ACK follows no MISSION_REQUEST, as a guided waypoint's does, but
+    the rover goes on to the service's target (its reported destination says so): the plan
+    is the operator's to change, the vehicle stays the service's."""
+    pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=12, modules="mode,arm,cmdlong,misc,wp")
+    plan = tmp_path / "plan.txt"
+    _plan_file(plan)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs = _load_beside_the_mission(svc, proc, out, plan)
+            assert wait_until(lambda: sitl.rover.mission.present(), 10)
+            # the clear is told from a guided waypoint by the rover's reported destination: first
+            # the service has heard one (on a loaded machine none may have come yet after two steps)
+            assert wait_until(lambda: vs.report_wall is not None and svc.core.clock() - vs.report_wall < 1.0, 20)
+            acks = svc.core.counters["mavlink.mission_ack_for_other"]
+            _say(proc, "wp clear")
+            assert wait_until(lambda: not sitl.rover.mission.items, 10), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: svc.core.counters["mavlink.mission_ack_for_other"] > acks, 10)
+            steps = vs.steps
+            assert wait_until(lambda: vs.steps >= steps + 2, 30), (vs.control, vs.control_reason)
+            assert vs.control == "service", vs.control_reason
+            assert svc.core.counters["vehicle.paused_by_operator"] == 0
+            assert svc.core.counters["vehicle.mission_ack_unexplained"] >= 1
+            assert svc.core.counters["vehicle.mission_ack_no_waypoint"] >= 1
+            assert sitl.state().mode == GUIDED and sitl.state().armed
         sitl.stop()
     finally:
         _close(proc, pair)
@@ -185,3 +227,47 @@ def test_the_mission_protocol_as_ardupilot_answers_it():
 
     _give(rover, gcs, gcs.mission_clear_all_encode(1, 1, M.MAV_MISSION_TYPE_MISSION), 50.0)
     assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_ACCEPTED and not rover.mission.present()
+
+
+def test_auto_runs_or_skips_the_other_items_as_rovers_auto_does():
+    """A plan with more than waypoints (Rover/mode_auto.cpp): DO_CHANGE_SPEED sets the
+    speed of the legs after it, a command Rover's AUTO does not know (NAV_TAKEOFF) is passed
+    over with "Skipping invalid cmd #22", one the SITL does not simulate (NAV_LOITER_TIME)
+    with a STATUSTEXT saying so, a frame with no position is passed over, and
+    NAV_RETURN_TO_LAUNCH drives home; MISSION_CURRENT and MISSION_ITEM_REACHED name only the
+    items driven to."""
+    rover, wire = Rover(PAPER, seed=1), _Wire()
+    rover.transports.append(wire)
+    rover.start(0.0)
+    gcs = _station()
+    wp = latlon(np.array(WAYPOINTS[0]), rover.origin)
+
+    def item(seq, command, params=(0, 0, 0, 0), at=(0.0, 0.0), frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+        return gcs.mission_item_int_encode(1, 1, seq, frame, command, 0, 1, *params, round(at[0] * 1e7),
+                                           round(at[1] * 1e7), 0.0, M.MAV_MISSION_TYPE_MISSION)
+
+    plan = [item(0, M.MAV_CMD_NAV_WAYPOINT, at=wp),
+            item(1, M.MAV_CMD_DO_CHANGE_SPEED, (1, 0.3, -1, 0)),
+            item(2, M.MAV_CMD_NAV_TAKEOFF, at=wp),
+            item(3, M.MAV_CMD_NAV_LOITER_TIME, (5, 0, 0, 0), at=wp),
+            item(4, M.MAV_CMD_NAV_WAYPOINT, at=(0, 0), frame=M.MAV_FRAME_LOCAL_NED),
+            item(5, M.MAV_CMD_NAV_WAYPOINT, at=wp),
+            item(6, M.MAV_CMD_NAV_RETURN_TO_LAUNCH)]
+    _give(rover, gcs, gcs.mission_count_encode(1, 1, len(plan), M.MAV_MISSION_TYPE_MISSION), 1.0)
+    for k, msg in enumerate(plan):
+        _give(rover, gcs, msg, 1.1 + 0.01 * k)
+    assert wire.of("MISSION_ACK")[-1].type == M.MAV_MISSION_ACCEPTED and len(rover.mission.items) == 7
+    assert rover.speed_override is None
+    assert rover.set_mode(AUTO) and rover.arm(True)
+    assert rover.busy and rover.speed_override == pytest.approx(0.3)
+    assert rover.leg.duration_us == pytest.approx(1e6 * math.dist(rover.home, WAYPOINTS[0]) / 0.3, rel=0.05)
+    for _ in range(100_000):
+        if not rover.busy:
+            break
+        rover.advance(10_000, 40.0)
+    assert [r.seq for r in wire.of("MISSION_CURRENT")] == [5, 6]
+    assert [r.seq for r in wire.of("MISSION_ITEM_REACHED")] == [5, 6]
+    assert rover.belief == pytest.approx(rover.home, abs=0.012)   # home again, where it started
+    texts = [t.text if isinstance(t.text, str) else t.text.decode("latin-1") for t in wire.of("STATUSTEXT")]
+    assert "Skipping invalid cmd #22" in texts and "SITL: cmd #19 not simulated, skipped" in texts, texts
+    assert texts[-1] == "Mission Complete", texts
