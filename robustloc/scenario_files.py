@@ -89,8 +89,8 @@ def float32_problem(coordinate: float, tolerance: float) -> str | None:
 
 
 def number_text(v: float) -> str:
-    """A bound as the error messages write it: 0.001, 10000, 1e7."""
-    return f"{v:g}".replace("e+0", "e").replace("e+", "e")
+    """A bound as the error messages write it: 0.001, 10000, 1e7, 1e-9."""
+    return f"{v:g}".replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
 
 
 def _range_text(lo: float, lo_ok: bool, hi: float, hi_ok: bool, unit: str) -> str:

@@ -33,7 +33,8 @@ The numeric keys' ranges are ``robustloc.scenario_files.NUMERIC_KEYS`` (step in 
 (0, 77.9] (a std of at most 45 deg), bearing_dof in (2, 1e6], outlier_rate in [0, 1),
 model_sigma in [0, 1e7] m, start_heading_deg in [-360, 360], compass_bias_deg in [-180, 180]);
 source and starts are within
-+-1e7 m (the service's bound on a vehicle's position), steps in 1..2^31 - 1 (its largest
++-1e7 m (the service's bound on a vehicle's position) and every start at least
+``MIN_START_RANGE_M`` (1e-9 m) from the source, steps in 1..2^31 - 1 (its largest
 max_steps); a value outside is a ConfigError naming the key and the unit written. A scenario
 flown over MAVLink (demo, sim) must also keep float32 local positions fine enough for its
 arrival tolerance (:meth:`Scenario.check_mavlink`); a comparison (no MAVLink) only notes it.
@@ -74,6 +75,12 @@ from robustloc.scenario_files import (MAX_COORDINATE_M, MAX_STEPS, NUMERIC_KEYS,
 
 #: most vehicles a scenario may have (vehicle 1 and MAX_VEHICLES - 1 entries of ``vehicles``)
 MAX_VEHICLES = 16
+#: m, the least distance from a start to the source: a millionth of the least step
+#: (NUMERIC_KEYS). Nearer, a start is "on the source": the bearing's Jacobian 1/rho and the
+#: Fisher information 1/rho^2 of its first bearing leave float64's range (the information's
+#: determinant overflows below about 1e-77 m, rho^2 underflows to 0 below about 1e-154 m)
+#: long before a nearer start means anything a sensor could tell apart
+MIN_START_RANGE_M = 1e-9
 
 
 def _finite_pair(v) -> bool:
@@ -86,6 +93,14 @@ def _finite_pair(v) -> bool:
 _PAIR_TEXT = f"two finite numbers within ±{number_text(MAX_COORDINATE_M)} m"
 #: what an entry of ``vehicles`` must be, for the error messages
 _VEHICLE_TABLE = "{start = [x, y], start_heading_deg = h, compass_bias_deg = b}"
+
+
+def _check_start_range(source, start, where: str) -> None:
+    """ConfigError (one line, ``where`` first) when ``start`` is within MIN_START_RANGE_M of ``source``."""
+    rho = math.dist(source, start)
+    if rho < MIN_START_RANGE_M:
+        raise ConfigError(f"{where} must differ from source by at least {number_text(MIN_START_RANGE_M)} m, "
+                          f"got {rho:.3g} m")
 
 
 def _finite_number(v) -> bool:
@@ -127,8 +142,7 @@ class Scenario(MissionModel):
             raise ConfigError(f"scenario {self.name!r}: start_heading_deg must be a finite number")
         if not isinstance(self.steps, int) or isinstance(self.steps, bool) or not 1 <= self.steps <= MAX_STEPS:
             raise ConfigError(f"scenario {self.name!r}: steps must be an integer in 1..{MAX_STEPS}, got {self.steps!r}")
-        if math.dist(self.source, self.start) == 0.0:
-            raise ConfigError(f"scenario {self.name!r}: start must differ from source")
+        _check_start_range(self.source, self.start, f"scenario {self.name!r}: start")
         object.__setattr__(self, "vehicles", self._checked_vehicles())
 
     def _checked_vehicles(self) -> tuple[VehicleStart, ...]:
@@ -154,8 +168,7 @@ class Scenario(MissionModel):
             check_numeric_keys({"start_heading_deg": v.start_heading_deg, "compass_bias_deg": v.compass_bias_deg},
                                f"{where}: vehicle {n}")
             start = (float(v.start[0]), float(v.start[1]))
-            if math.dist(self.source, start) == 0.0:
-                raise ConfigError(f"{where}: vehicle {n}: start must differ from source")
+            _check_start_range(self.source, start, f"{where}: vehicle {n}: start")
             out.append(VehicleStart(start, float(v.start_heading_deg), float(v.compass_bias_deg)))
         return tuple(out)
 
