@@ -502,3 +502,44 @@ def test_before_entry_the_published_covariance_is_unknown_unless_the_range_is_bo
         drive(E.GraphEstimator(), 60, seed=seed, source=src, each=check)
     assert seen["provisional"] > 30 and seen["provisional"] > seen["bounded"]
     assert seen["worst_paper"] > 1e5, seen
+
+
+def _with_a_parked_vehicle(seed, steps, moving=True):
+    """Vehicle 1 on the paper circle (as :func:`drive`) and vehicle 2 parked at (1, 1), which
+    never moves and takes a bearing at every update (a stalled rover whose goniometer streams:
+    every bearing on its start pose). Returns the last snapshot."""
+    rng = np.random.default_rng(seed)
+    src, parked, u = np.array([0.0, 1.0]), np.array([1.0, 1.0]), np.zeros(2)
+    est = E.GraphEstimator()
+    if moving:
+        est.add_vehicle(1, (0.0, 0.0, 0.0))
+    est.add_vehicle(2, (*parked, 0.0))
+    bound = math.radians(10)
+    for k in range(steps + 1):
+        if moving:
+            if k:
+                a = azimuth(src, u) + math.pi / 2
+                r, at = MotionNoise().sample(rng, a, 0.01)
+                u = motion_step(u, at, r)
+                est.add_odometry(1, 0.01 * np.array([math.cos(a), math.sin(a)]), a)
+            est.add_bearing(1, wrap_angle(azimuth(src, u) + rng.uniform(-bound, bound)))
+        est.add_bearing(2, wrap_angle(azimuth(src, parked) + rng.uniform(-bound, bound)))
+        snap = est.update()
+    return snap
+
+
+def test_a_parked_vehicle_streaming_bearings_keeps_the_fleet_consistent():
+    """A vehicle that never moves adds one line's information however many bearings it
+    streams (they share its one pose, MergedBearings): with a moving vehicle beside it the
+    fleet's mean NEES over 16 runs of 80 steps stays in [1, 4] (2 ideal; measured 2.35, and
+    1.80 over 20 runs of 120 steps); alone it never makes the source observable and says why."""
+    src = np.array([0.0, 1.0])
+    nees = []
+    for seed in range(16):
+        snap = _with_a_parked_vehicle(2000 + seed, 80)
+        assert snap.observable, snap.reason
+        e = snap.source - src
+        nees.append(float(e @ np.linalg.solve(snap.source_cov, e)))
+    assert 1.0 <= np.mean(nees) <= 4.0, np.round(nees, 2)
+    alone = _with_a_parked_vehicle(7, 80, moving=False)
+    assert not alone.observable and "one position" in alone.reason
