@@ -607,9 +607,11 @@ def sigma_points_2d(mean, cov) -> tuple[np.ndarray, np.ndarray]:
     return points, np.array([SIGMA_KAPPA / (2.0 + SIGMA_KAPPA), outer, outer, outer, outer])
 
 
-#: the farthest hypothesis of the expected family, in units of the estimated range: inverse
-#: ranges of sigma points are clipped at 1 / (MAX_RANGE_FACTOR rho_hat), and the past bearings'
-#: information at a hypothesis has a prior of that range, I / (MAX_RANGE_FACTOR rho_hat)^2
+#: the farthest and nearest hypotheses of the expected family, in units of the estimated range:
+#: inverse ranges of sigma points are clipped to [1 / (MAX_RANGE_FACTOR rho_hat), MAX_RANGE_FACTOR /
+#: rho_hat] (a wide inverse-range spread otherwise puts a hypothesis on the robot itself, where
+#: the past bearings' information 1/rho^2 is singular), and the past bearings' information at a
+#: hypothesis has a prior of the farthest range, I / (MAX_RANGE_FACTOR rho_hat)^2
 MAX_RANGE_FACTOR = 10.0
 
 
@@ -665,7 +667,7 @@ def expectation_hypotheses(state: PlannerState) -> tuple[np.ndarray, np.ndarray,
       models' uncertainties together), taken to modified polar coordinates (bearing,
       inverse range; Aidala & Hammel 1983), where a bearings-only range uncertainty is
       near Gaussian; unscented sigma points there (:func:`sigma_points_2d`), inverse
-      ranges clipped at 1 / (MAX_RANGE_FACTOR rho_hat), mapped back.
+      ranges clipped to [1 / (MAX_RANGE_FACTOR rho_hat), MAX_RANGE_FACTOR / rho_hat], mapped back.
     - What is known there: the joint covariance plus, on the source block, the PSD part of
       ``C_j - C_hat``, C_x = :func:`past_bearing_covariance` at x: a hypothesis at which the
       same past bearings would say less than at s_hat starts from that much less.
@@ -676,7 +678,7 @@ def expectation_hypotheses(state: PlannerState) -> tuple[np.ndarray, np.ndarray,
     d0 = state.source - state.current
     rho = float(math.hypot(d0[0], d0[1]))
     polar, weights = sigma_points_2d([math.atan2(d0[1], d0[0]), 1.0 / rho], relative_polar_covariance(state))
-    inv_range = np.maximum(polar[:, 1], 1.0 / (MAX_RANGE_FACTOR * rho))
+    inv_range = np.clip(polar[:, 1], 1.0 / (MAX_RANGE_FACTOR * rho), MAX_RANGE_FACTOR / rho)
     points = np.stack([np.cos(polar[:, 0]), np.sin(polar[:, 0])], axis=1) / inv_range[:, None]
     past = past_bearing_covariance(np.vstack([state.source, state.current + points]), state.positions,
                                    state.bearing_std, MAX_RANGE_FACTOR * rho)

@@ -97,7 +97,7 @@ def expectation_hypotheses_reference(state: PlannerState):
     polar = [mean, mean + c * chol[:, 0], mean - c * chol[:, 0], mean + c * chol[:, 1], mean - c * chol[:, 1]]
     weights = [SIGMA_KAPPA / (2.0 + SIGMA_KAPPA)] + [1.0 / (2.0 * (2.0 + SIGMA_KAPPA))] * 4
     r_max = MAX_RANGE_FACTOR * rho
-    points = [np.array([math.cos(b), math.sin(b)]) / max(i, 1.0 / r_max) for b, i in polar]
+    points = [np.array([math.cos(b), math.sin(b)]) / min(max(i, 1.0 / r_max), MAX_RANGE_FACTOR / rho) for b, i in polar]
 
     def past(src):
         info = np.eye(2) / r_max**2

@@ -5,7 +5,9 @@ the truth there."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from robustloc.cli import main
@@ -48,3 +50,34 @@ def test_a_start_just_off_the_source_runs_every_kind_of_rule():
         res = simulate_run(RunSpec(near, strategy, "graph", 0, 0, 12))
         assert res.crash == "" and res.planner_errors == 0, (strategy, res.crash)
         assert math.isfinite(res.rows[-1][9]) and res.rows[-1][9] < 10 * near.step, (strategy, res.rows[-1][9])
+
+
+def test_a_wide_range_uncertainty_puts_no_expected_hypothesis_on_the_robot():
+    """A model discrepancy sigma_f of 1e7 m (the largest a scenario takes) makes the inverse
+    range's spread huge: a sigma point then lay ~1e-12 m from the robot, where the past
+    bearings' information (1/rho^2) was singular, and np.linalg.inv raised LinAlgError out of
+    the plan (it killed ``robustloc compare --estimator implicit`` on such a scenario). The
+    hypotheses now stay within MAX_RANGE_FACTOR of the estimated range either way."""
+    from robustloc.graphs.guard import TrapGuard
+    from robustloc.graphs.models import MotionNoise, azimuth
+    from robustloc.graphs.planner import MAX_RANGE_FACTOR, PlannerState, expectation_hypotheses, plan_heading
+
+    src = np.array([0.0, 1.0])
+    u = np.stack([np.zeros(12), np.arange(12) * 0.01], 1) + np.stack([np.arange(12) * 0.004, np.zeros(12)], 1)
+    az = azimuth(src, u) + np.linspace(-0.1, 0.1, 12)
+    joint = np.diag([1e-6, 1e-6, 1e-2, 1e-2])
+    state = PlannerState(u, az, np.array([0.03, 0.2]), u[-1], 0.01, MotionNoise(), PAPER.bearing_std, 1e7, joint)
+    points, _, priors = expectation_hypotheses(state)
+    rho = float(np.hypot(*(state.source - state.current)))
+    ranges = np.hypot(points[:, 0], points[:, 1])
+    assert ranges.min() >= rho / MAX_RANGE_FACTOR * (1 - 1e-12) and ranges.max() <= rho * MAX_RANGE_FACTOR * (1 + 1e-12)
+    assert np.all(np.isfinite(priors))
+    heading = plan_heading(state, "posterior-d", guard=TrapGuard.off(), horizon=20, expectation=True).heading
+    assert math.isfinite(heading)
+
+
+def test_the_implicit_estimator_with_the_largest_model_discrepancy_runs_the_expected_family():
+    scn = load_scenario(str(Path(__file__).resolve().parents[1] / "examples/scenarios/edge/model-sigma.toml"))
+    for strategy in ("adaptive-d", "expected-d"):
+        res = simulate_run(RunSpec(scn, strategy, "implicit", 0, 0, 40))
+        assert res.crash == "" and res.planner_errors == 0, (strategy, res.crash, res.planner_errors)
