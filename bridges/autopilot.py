@@ -193,6 +193,20 @@ def not_rover(heartbeat: Any) -> str | None:
     return None
 
 
+def mode_name(mode: int | None) -> str:
+    """A Rover custom mode for a person: "RTL (11)", "mode 99" for one Rover does not have."""
+    try:
+        return f"{Mode(mode).name} ({int(mode)})"
+    except (TypeError, ValueError):
+        return f"mode {mode}"
+
+
+def command_name(command: int) -> str:
+    """A MAV_CMD for a person: "MAV_CMD_DO_REPOSITION (192)", "command 9999" for an unknown one."""
+    entry = M.enums.get("MAV_CMD", {}).get(command)
+    return f"{entry.name} ({command})" if entry is not None else f"command {command}"
+
+
 def _enum_name(enum: str, value: int) -> str:
     """The MAVLink name of ``value`` in ``enum`` (e.g. MAV_AUTOPILOT_PX4), or "unknown"."""
     entry = M.enums.get(enum, {}).get(value)

@@ -367,6 +367,11 @@ class Recovery:
                                        "estimator": self.config.estimator_dict()})
         log.info("restored from journal %s: %d events, %d bearings, mission %s, in %.1f s", self.journal.path,
                  self.restored_events, len(self.est.bearings), self.mission, progress.elapsed())
+        for vs in self.vehicles.values():
+            if vs.control == Control.OPERATOR:   # as live (VehicleControl._operator_takeover): one line for a person
+                log.warning("vehicle %d is still its operator's (since before the restart: %s); the service sends "
+                            "it nothing until `robustloc client mission resume --vehicle %d`", vs.vehicle,
+                            vs.control_reason, vs.vehicle)
 
     def _restore_link(self, vs: VehicleState, p: dict[str, Any]) -> None:
         """A journaled link fact of ``vs`` (:meth:`VehicleControl._link_fact`): ``ready`` (the

@@ -651,8 +651,8 @@ class VehicleControl:
                 # another ground station's command, answered on a link the service hears
                 self.counters["mavlink.ack_for_other"] += 1
                 if tm.accepted and tm.command in TAKEOVER_COMMANDS:
-                    self._taken_by_station(vs, f"system {tm.target_system} commanded it (command {tm.command} "
-                                               "accepted)")
+                    self._taken_by_station(vs, f"system {tm.target_system} commanded it "
+                                               f"({autopilot.command_name(tm.command)}, accepted)")
             elif tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
                 # the answer to the service's own request for the origin (:meth:`ask_origins`);
                 # any other (a ground station's) is an ack like the rest
@@ -1060,7 +1060,10 @@ class VehicleControl:
                 else:
                     self._operator_takeover(vs, reason)   # journaled before the link changes below
             if vs.link == Link.READY:
-                log.warning("vehicle %d left GUIDED/armed (mode %s armed %s)", vehicle, vs.mode, vs.armed)
+                # said once: a takeover's own line (_operator_takeover) already says it
+                log.log(logging.INFO if vs.control == Control.OPERATOR else logging.WARNING,
+                        "vehicle %d left GUIDED/armed (%s, %s)", vehicle, autopilot.mode_name(vs.mode),
+                        "armed" if vs.armed else "disarmed")
                 vs.link = Link.CONFIGURING
                 vs.clock_checked = not (vs.telemetry or vs.pose_times)
         if self.mission == Mission.COMPLETED and vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED):
@@ -1530,11 +1533,17 @@ class VehicleControl:
         self.counters["vehicle.paused_by_operator"] += 1
         self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "
                                f'{{"command": "resume", "vehicle": {vs.vehicle}}}')
+        # the one line a person beside `robustloc serve` sees at the default level
+        log.warning("vehicle %d paused by its operator (now %s, %s): %s; the service sends it nothing until "
+                    "`robustloc client mission resume --vehicle %d`", vs.vehicle, autopilot.mode_name(vs.mode),
+                    "armed" if vs.armed else "disarmed", reason, vs.vehicle)
 
     def release_operator(self, vs: VehicleState, now: float, reason: str) -> None:
         """Hand ``vs`` back to the service (an explicit resume): journaled, then configure."""
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.SERVICE, "reason": reason},
                             vehicle=vs.vehicle)
+        log.warning("vehicle %d handed back to the service (%s): GUIDED and armed again, then planned from where "
+                    "it is", vs.vehicle, reason)
         vs.handed_back()
         vs.forget_targets()   # the operator's destination stands until the service's next target
         vs.report_gate = None   # a human handed it back: no wait from before overrules that
