@@ -81,6 +81,10 @@ INPUT_OVERHEAD = 512     # bytes counted for an input beside its payloads (the t
 #: inputs the worker takes off the queue before the periodic work, so a backlog goes into
 #: one estimator update (whose cost is mostly per update, not per bearing)
 DRAIN_BATCH = 4096
+#: s a vehicle's MAVLink signing trouble is named (health, the waiting line) after its frames last showed it
+SIGNING_WINDOW = 10.0
+#: acked commands (mode, arm, requests) unanswered before a vehicle that signs is said to drop them
+SIGNING_UNANSWERED = 2
 #: bearings Zenoh's channel holds for the pump thread (see Service._pump_bearings)
 BEARING_CHANNEL = 4096
 ENQUEUE_POLL = 0.1       # s between a waiting callback's checks that the worker still drains (else it drops)
@@ -206,6 +210,9 @@ class Service:
         self._token = None
         self._instance_token = None
         self._liveliness_sub = None
+        #: vehicle -> (its link's signing refusals and signed frames, monotonic s they last grew)
+        self._signing_seen: dict[int, tuple[tuple[int, int, int], float]] = {}
+        self._signing_lock = threading.Lock()
         #: Zenoh ids of the other services whose liveliness token is on this prefix (none: commanding)
         self._others: set[str] = set()
         self._others_lock = threading.Lock()
@@ -406,7 +413,7 @@ class Service:
         others = self.other_services()
         problems = self.worker_problems() + [
             f"another service on prefix {self.config.prefix} (zenoh id {zid}): no command is sent until it goes"
-            for zid in others]
+            for zid in others] + list(self.signing_problems().values())
         now = core.clock()
         last = core.last_update_wall
         return health_now(health, problems, self.worker_alive(), now - core.started_wall,
@@ -425,6 +432,47 @@ class Service:
         if waiting is not None and waiting > WATCHDOG:
             out.append(f"the journal writer (pid {journal.writer_pid}) has not made a write durable "
                        f"for {waiting:.1f} s")
+        return out
+
+    def signing_problems(self) -> dict[int, str]:
+        """Vehicles MAVLink 2 signing keeps apart from the service, and why, while their frames
+        show it (within SIGNING_WINDOW s): frames refused for a signature that does not verify
+        (another key) or for none (the vehicle does not sign) while the vehicle is not heard;
+        or, the service without ``signing_key``, frames the vehicle signs while no command it
+        acks (mode, arm, requests) has been answered: an autopilot that signs drops unsigned
+        commands, so the vehicle is heard and never moves."""
+        now = time.monotonic()
+        out: dict[int, str] = {}
+        state = self.snapshot()
+        vehicles = state.get("vehicles", {})
+        # commands the vehicle acks (targets are not acked), and the acks the service got
+        counters = state.get("counters", {})
+        asked = sum(counters.get(f"command.{c}", 0) for c in ("set_mode", "arm", "request_origin",
+                                                                "set_message_interval"))
+        acked = counters.get("mavlink.COMMAND_ACK", 0) - counters.get("mavlink.ack_for_other", 0)
+        for v, link in list(self.links.items()):
+            stats = link.stats
+            signed = 0 if self.config.signing_key else link.mav.signing.sig_count
+            counts = (stats.get("bad_signature", 0), stats.get("unsigned_rejected", 0), signed)
+            with self._signing_lock:
+                was, grew = self._signing_seen.get(v, ((0, 0, 0), -math.inf))
+                grown = tuple(n > w for n, w in zip(counts, was))
+                if any(grown):
+                    grew = now
+                self._signing_seen[v] = (counts, grew)
+            if now - grew > SIGNING_WINDOW:
+                continue
+            unheard = vehicles.get(v, {}).get("link") in (Link.WAITING, Link.LOST)
+            if counts[0] and unheard:
+                out[v] = (f"vehicle {v}: {counts[0]} of its frames refused by MAVLink signing (signed with "
+                          "another key, or replayed): is signing_key the vehicle's key?")
+            elif counts[1] and unheard:
+                out[v] = (f"vehicle {v}: {counts[1]} of its frames refused as unsigned: the vehicle does not sign "
+                          "(set up signing on it with the service's key, or run the service without signing_key)")
+            elif counts[2] and asked >= SIGNING_UNANSWERED and not acked:
+                out[v] = (f"vehicle {v}: it signs its frames (MAVLink 2 signing), the service has no signing_key "
+                          f"and none of its {asked} commands was acknowledged: an autopilot that signs drops "
+                          "unsigned commands; give the service the vehicle's key (signing_key)")
         return out
 
     def other_services(self) -> list[str]:
@@ -515,6 +563,9 @@ class Service:
         which vehicles, the keys their heartbeat is awaited on, where the session listens
         and connects, and how many Zenoh peers and routers it has."""
         waiting = self.waiting_for()
+        signing = self.signing_problems()
+        if not waiting and signing:   # heard, but its commands dropped
+            return "; ".join(signing.values())
         if not waiting or self.session is None:
             return None
         info = self.session.info
@@ -531,6 +582,11 @@ class Service:
                           for v in waiting for c in vehicles.get(v, {}).get("other_autopilots", ()))
         others += "".join(f" (vehicle {v}'s heartbeat says {vehicles[v]['not_rover']}: the service drives ArduPilot "
                           "Rovers only)" for v in waiting if vehicles.get(v, {}).get("not_rover"))
+        others += "".join(f" (vehicle {v} lost: its last heartbeat {vehicles[v]['heartbeat_age']:.0f} s ago; "
+                          "nothing is sent to it until it is heard again)" for v in waiting
+                          if vehicles.get(v, {}).get("link") == Link.LOST
+                          and vehicles[v].get("heartbeat_age") is not None)
+        others += "".join(f" ({signing[v].removeprefix(f'vehicle {v}: ')})" for v in waiting if v in signing)
         return (f"waiting for the heartbeat of vehicle{'s' if len(waiting) > 1 else ''} "
                 f"{', '.join(map(str, waiting))} on {', '.join(keys.mavlink_out(p, v) for v in waiting)}{others}; "
                 f"zenoh {self.zenoh_where}; connected to {len(info.peers_zid())} peer(s), "

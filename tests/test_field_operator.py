@@ -1,0 +1,214 @@
+"""What a person beside a rover reads from ``robustloc serve``, over the real thing: the
+``robustloc sim`` rover (its own process, Zenoh on ``tcp/127.0.0.1``, scouting off, and a UDP
+output for MAVProxy), ``robustloc serve`` processes on a SQLite journal, MAVProxy as the ground
+station, ``robustloc client`` for the resume.
+
+- A ground station's takeover (``mode HOLD``, a "fly to here") and the hand-back are each one
+  line on serve's stderr at the default level, naming the mode and command by name and how to
+  hand the vehicle back; a restart on the journal says the vehicle is still its operator's; a
+  stalled link's periodic line says the vehicle is lost.
+- MAVLink signing that keeps the service and the vehicle apart is named by health and by
+  serve's periodic line: the service with another key (the vehicle's frames refused), and the
+  service without a key beside a vehicle that signs (heard, every command dropped: health said
+  "ok" and the rover never moved). With the vehicle's key none of it is said."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from conftest import free_port, query_json, wait_service_reachable, wait_until, zenoh_config
+from robustloc.bridges import keys
+from robustloc.bridges.signing import key_from_passphrase, write_key_file
+from test_sim_mavproxy import MAVPROXY, Lines
+
+ROBUSTLOC = [sys.executable, "-m", "robustloc.cli"]
+HEALTH = keys.service_queryable("robustloc", "health")
+MISSION = keys.service_queryable("robustloc", "mission")
+STATE = keys.service_queryable("robustloc", "state")
+#: the SITL's home (sim/params.py): MAVProxy's "fly to here" is a point 60 m north-east of it
+HOME = (-35.363261, 149.16523)
+
+
+class Procs:
+    """Processes of one test, each ended (SIGTERM, then SIGKILL) at its end."""
+
+    def __init__(self, cwd: Path) -> None:
+        self.cwd, self.procs = cwd, []
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(cwd))
+
+    def start(self, cmd: list[str], **kw) -> subprocess.Popen:
+        kw.setdefault("stdout", subprocess.DEVNULL)
+        kw.setdefault("stderr", subprocess.DEVNULL)
+        p = subprocess.Popen(cmd, cwd=self.cwd, env=self.env, **kw)
+        self.procs.append(p)
+        return p
+
+    def serve(self, sim_port: int, port: int, *args: str) -> tuple[subprocess.Popen, Lines]:
+        p = self.start(ROBUSTLOC + ["serve", "--scenario", "field-100m", "--vehicle", "1", "--max-steps", "2000",
+                                    "--zenoh-connect", f"tcp/127.0.0.1:{sim_port}",
+                                    "--zenoh-listen", f"tcp/127.0.0.1:{port}", *args],
+                       stderr=subprocess.PIPE, text=True)
+        return p, Lines(p.stderr)
+
+    @staticmethod
+    def end(p: subprocess.Popen) -> None:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            if p.stdin and not p.stdin.closed:
+                p.stdin.close()
+            self.end(p)
+
+
+@contextlib.contextmanager
+def _procs(tmp_path):
+    procs = Procs(tmp_path)
+    try:
+        yield procs
+    finally:
+        procs.close()
+
+
+def _sim(procs: Procs, sim_port: int, *args: str) -> subprocess.Popen:
+    return procs.start(ROBUSTLOC + ["sim", "--scenario", "field-100m", "--realtime", "--seed", "3",
+                             "--zenoh-listen", f"tcp/127.0.0.1:{sim_port}", *args])
+
+
+def _health(session) -> dict:
+    try:
+        return query_json(session, HEALTH)
+    except AssertionError:
+        return {}
+
+
+def _vehicle(session) -> dict:
+    try:
+        return query_json(session, STATE)["vehicles"]["1"]
+    except (AssertionError, KeyError):
+        return {}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_a_takeover_and_its_hand_back_are_each_one_line_on_serves_stderr(tmp_path):
+    sim_port, port, gcs_port = free_port(), free_port(), free_port("udp")
+    with _procs(tmp_path) as procs, zenoh.open(zenoh_config(connect=(f"tcp/127.0.0.1:{port}",))) as s:
+        sim = _sim(procs, sim_port, "--udp", f"udpout:127.0.0.1:{gcs_port}")
+        gcs = procs.start([sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{gcs_port}",
+                           f"--state-basedir={tmp_path}", "--default-modules=mode,arm,cmdlong,misc"],
+                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        out = Lines(gcs.stdout)
+        assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+
+        def gcs_says(line: str) -> None:
+            gcs.stdin.write(line + "\n")
+            gcs.stdin.flush()
+
+        serve, err = procs.serve(sim_port, port, "--journal", "field.db")
+        wait_service_reachable(s, timeout=60)
+        assert wait_until(lambda: query_json(s, MISSION)["mission"]["steps"].get("1", 0) >= 3, 60)
+
+        gcs_says("mode HOLD")
+        assert err.wait_for("vehicle 1 paused by its operator (now HOLD (4), armed)", 20), err.lines
+        line = next(x for x in err.lines if "paused by its operator" in x)
+        assert "WARNING" in line and "robustloc client mission resume --vehicle 1" in line, line
+        assert _vehicle(s)["control"] == "paused-by-operator"
+
+        resume = subprocess.run(ROBUSTLOC + ["client", "--zenoh-connect", f"tcp/127.0.0.1:{port}", "mission",
+                                             "resume", "--vehicle", "1"], capture_output=True, text=True, timeout=60)
+        assert resume.returncode == 0, resume.stderr
+        assert err.wait_for("vehicle 1 handed back to the service (resume request for vehicle 1)", 20), err.lines
+        assert wait_until(lambda: _vehicle(s).get("link") == "ready", 30), _vehicle(s)
+
+        # a "fly to here" 60 m away: acked to MAVProxy, on the link the service hears
+        gcs_says(f"guided {HOME[0] + 0.0004:.7f} {HOME[1] + 0.0005:.7f} 0")
+        assert err.wait_for("system 255 commanded it (MAV_CMD_DO_REPOSITION (192), accepted)", 20), err.lines
+        # one line for each takeover: the heartbeat's "left GUIDED/armed" is said by the first alone
+        assert sum("paused by its operator" in x for x in err.lines) == 2, err.lines
+        assert not any("vehicle 1 left GUIDED/armed" in x for x in err.lines), err.lines
+
+        procs.end(serve)
+        assert serve.returncode == 0
+        serve, err = procs.serve(sim_port, port, "--journal", "field.db")
+        assert err.wait_for("vehicle 1 is still its operator's (since before the restart: system 255 commanded "
+                            "it (MAV_CMD_DO_REPOSITION (192), accepted))", 60), err.lines
+        wait_service_reachable(s, timeout=60)
+        assert _health(s)["vehicles_paused_by_operator"] == [1]
+
+        # the rover's link stalls: serve's periodic line says the vehicle is lost, and since when
+        sim.send_signal(signal.SIGSTOP)
+        try:
+            assert err.wait_for("(vehicle 1 lost: its last heartbeat", 60), err.lines
+        finally:
+            sim.send_signal(signal.SIGCONT)
+        line = next(x for x in err.lines if "vehicle 1 lost:" in x)
+        assert line.split("waiting for the heartbeat of vehicle 1 on robustloc/1/mavlink/out")[1].startswith(
+            " (vehicle 1 lost: its last heartbeat "), line
+        assert wait_until(lambda: _vehicle(s).get("link") not in (None, "lost"), 60), _vehicle(s)
+
+
+@pytest.mark.slow
+def test_signing_that_keeps_the_service_from_the_vehicle_is_named(tmp_path):
+    """One signing SITL rover; services with another key, without a key, with its key."""
+    for name, phrase in (("rover.key", "field pass"), ("other.key", "not the rover's")):
+        write_key_file(str(tmp_path / name), key_from_passphrase(phrase))
+    sim_port = free_port()
+    with _procs(tmp_path) as procs:
+        _sim(procs, sim_port, "--signing-key", "rover.key")
+
+        def run(journal: str, verdict, *args: str) -> tuple[dict, dict, list[str]]:
+            """A service's health and vehicle once ``verdict(health, vehicle)`` holds, and its stderr."""
+            port = free_port()
+            serve, err = procs.serve(sim_port, port, "--journal", journal, *args)
+            with zenoh.open(zenoh_config(connect=(f"tcp/127.0.0.1:{port}",))) as s:
+                wait_service_reachable(s, timeout=60)
+                seen: list[tuple[dict, dict]] = []
+
+                def judged() -> bool:
+                    seen.append((_health(s), _vehicle(s)))
+                    return verdict(*seen[-1])
+
+                assert wait_until(judged, 60, interval=0.5), (seen[-1:], err.lines)
+                health, vehicle = seen[-1]
+                if verdict is not ready:   # its periodic line too (every 5 s)
+                    assert err.wait_for("sign", 15), err.lines
+            procs.end(serve)
+            return health, vehicle, err.lines
+
+        def reason(text: str):
+            return lambda health, vehicle: any(text in r for r in health.get("reasons", []))
+
+        def ready(health, vehicle):
+            return vehicle.get("link") == "ready" and vehicle.get("steps", 0) >= 2
+
+        why = "of its frames refused by MAVLink signing (signed with another key, or replayed): is signing_key " \
+              "the vehicle's key?"
+        health, vehicle, lines = run("other.db", reason(why), "--signing-key", "other.key")
+        assert health["status"] == "degraded" and vehicle["link"] == "waiting", (health, vehicle)
+        assert any("waiting for the heartbeat of vehicle 1" in x and why in x for x in lines), lines
+
+        why = "it signs its frames (MAVLink 2 signing), the service has no signing_key and none of its"
+        health, vehicle, lines = run("nokey.db", reason(why))
+        # heard, its GUIDED and arm dropped: it never moved (health said "ok" here before)
+        assert health["status"] == "degraded" and vehicle["link"] != "waiting", (health, vehicle)
+        assert vehicle["steps"] == 0 and not vehicle["armed"], vehicle
+        assert any(why in x and "WARNING" in x for x in lines), lines
+
+        health, vehicle, lines = run("rover.db", ready, "--signing-key", "rover.key")
+        assert not any("sign" in r for r in health["reasons"]), health
+        assert not any("sign" in x for x in lines), lines
