@@ -271,7 +271,7 @@ def takeover_by(msg: Any, vehicle: int) -> str | None:
     if kind in _TAKEOVER_MESSAGES or (kind == "RC_CHANNELS_OVERRIDE" and _overrides(msg)):
         return kind
     if kind in ("COMMAND_LONG", "COMMAND_INT") and msg.command in TAKEOVER_COMMANDS:
-        return f"{kind} {msg.command}"
+        return f"{kind} {command_name(msg.command)}"
     if kind in ("MISSION_ITEM", "MISSION_ITEM_INT") and msg.current == 2:
         return f"{kind} (guided)"
     return None

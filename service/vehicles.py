@@ -1534,7 +1534,7 @@ class VehicleControl:
         self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "
                                f'{{"command": "resume", "vehicle": {vs.vehicle}}}')
         # the one line a person beside `robustloc serve` sees at the default level
-        log.warning("vehicle %d paused by its operator (now %s, %s): %s; the service sends it nothing until "
+        log.warning("vehicle %d paused by its operator (last seen in %s, %s): %s; the service sends it nothing until "
                     "`robustloc client mission resume --vehicle %d`", vs.vehicle, autopilot.mode_name(vs.mode),
                     "armed" if vs.armed else "disarmed", reason, vs.vehicle)
 
