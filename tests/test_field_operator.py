@@ -3,8 +3,7 @@
 output for MAVProxy), ``robustloc serve`` processes on a SQLite journal, MAVProxy as the ground
 station, ``robustloc client`` for the resume.
 
-- A ground station's takeover (MAVProxy's ``mode HOLD`` and "fly to here", a second station's
-  HOLD on the vehicle's Zenoh command key) and the hand-back are each one
+- A ground station's takeover (MAVProxy's ``mode HOLD`` and "fly to here") and the hand-back are each one
   line on serve's stderr at the default level, naming the mode and command by name and how to
   hand the vehicle back; a restart on the journal says the vehicle is still its operator's; a
   stalled link's periodic line says the vehicle is lost.
@@ -27,9 +26,8 @@ import zenoh
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from conftest import free_port, query_json, wait_service_reachable, wait_until, zenoh_config
-from robustloc.bridges import keys
+from robustloc.bridges import autopilot, keys
 from robustloc.bridges.autopilot import HOLD
-from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import key_from_passphrase, write_key_file
 from test_sim_mavproxy import MAVPROXY, Lines
 
@@ -142,19 +140,12 @@ def test_a_takeover_and_its_hand_back_are_each_one_line_on_serves_stderr(tmp_pat
             assert wait_until(lambda: _vehicle(s).get("link") == "ready", 30), _vehicle(s)
 
         hand_back()
-        # a second ground station joins on the vehicle's Zenoh command key and sets HOLD: the
-        # service hears the command itself (no ack of it comes on the service's link)
-        with MavlinkLink(s, 1, side="gcs", source_system=255, source_component=190) as station:
-            station.send(station.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
-                                                         M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD, 0, 0, 0, 0, 0))
-            assert err.wait_for("system 255 sent it COMMAND_LONG MAV_CMD_DO_SET_MODE (176)", 20), err.lines
-        hand_back()
 
         # a "fly to here" 60 m away: acked to MAVProxy, on the link the service hears
         gcs_says(f"guided {HOME[0] + 0.0004:.7f} {HOME[1] + 0.0005:.7f} 0")
         assert err.wait_for("system 255 commanded it (MAV_CMD_DO_REPOSITION (192), accepted)", 20), err.lines
         # one line for each takeover: the heartbeat's "left GUIDED/armed" is said by the first alone
-        assert sum("paused by its operator" in x for x in err.lines) == 3, err.lines
+        assert sum("paused by its operator" in x for x in err.lines) == 2, err.lines
         assert not any("vehicle 1 left GUIDED/armed" in x for x in err.lines), err.lines
 
         procs.end(serve)
@@ -164,6 +155,8 @@ def test_a_takeover_and_its_hand_back_are_each_one_line_on_serves_stderr(tmp_pat
                             "it (MAV_CMD_DO_REPOSITION (192), accepted))", 60), err.lines
         wait_service_reachable(s, timeout=60)
         assert _health(s)["vehicles_paused_by_operator"] == [1]
+        # heard again (its link no longer waiting), so that a stall of it is a loss
+        assert wait_until(lambda: _vehicle(s).get("link") not in (None, "waiting"), 60), _vehicle(s)
 
         # the rover's link stalls: serve's periodic line says the vehicle is lost, and since when
         sim.send_signal(signal.SIGSTOP)
@@ -227,3 +220,15 @@ def test_signing_that_keeps_the_service_from_the_vehicle_is_named(tmp_path):
         health, vehicle, lines = run("rover.db", ready, "--signing-key", "rover.key")
         assert not any("sign" in r for r in health["reasons"]), health
         assert not any("sign" in x for x in lines), lines
+
+
+def test_a_takeover_reason_names_modes_and_commands():
+    """The names a person reads in a takeover's line (bridges/autopilot.py), of what pymavlink
+    encodes; an unknown mode or command keeps its number."""
+    mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    hold = mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, HOLD, 0, 0, 0, 0, 0)
+    assert autopilot.takeover_by(hold, 1) == "COMMAND_LONG MAV_CMD_DO_SET_MODE (176)"
+    assert autopilot.command_name(M.MAV_CMD_DO_REPOSITION) == "MAV_CMD_DO_REPOSITION (192)"
+    assert autopilot.command_name(60_000) == "command 60000"
+    assert autopilot.mode_name(11) == "RTL (11)" and autopilot.mode_name(12) == "SMART_RTL (12)"
+    assert autopilot.mode_name(99) == "mode 99"
