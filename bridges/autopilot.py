@@ -193,6 +193,20 @@ def not_rover(heartbeat: Any) -> str | None:
     return None
 
 
+def mode_name(mode: int | None) -> str:
+    """A Rover custom mode for a person: "RTL (11)", "mode 99" for one Rover does not have."""
+    try:
+        return f"{Mode(mode).name} ({int(mode)})"
+    except (TypeError, ValueError):
+        return f"mode {mode}"
+
+
+def command_name(command: int) -> str:
+    """A MAV_CMD for a person: "MAV_CMD_DO_REPOSITION (192)", "command 9999" for an unknown one."""
+    entry = M.enums.get("MAV_CMD", {}).get(command)
+    return f"{entry.name} ({command})" if entry is not None else f"command {command}"
+
+
 def _enum_name(enum: str, value: int) -> str:
     """The MAVLink name of ``value`` in ``enum`` (e.g. MAV_AUTOPILOT_PX4), or "unknown"."""
     entry = M.enums.get(enum, {}).get(value)
@@ -257,7 +271,7 @@ def takeover_by(msg: Any, vehicle: int) -> str | None:
     if kind in _TAKEOVER_MESSAGES or (kind == "RC_CHANNELS_OVERRIDE" and _overrides(msg)):
         return kind
     if kind in ("COMMAND_LONG", "COMMAND_INT") and msg.command in TAKEOVER_COMMANDS:
-        return f"{kind} {msg.command}"
+        return f"{kind} {command_name(msg.command)}"
     if kind in ("MISSION_ITEM", "MISSION_ITEM_INT") and msg.current == 2:
         return f"{kind} (guided)"
     return None
