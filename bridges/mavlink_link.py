@@ -517,7 +517,12 @@ class MavlinkLink:
         self._to_inbox((sample.payload.to_bytes(), self._delay.late(_stamp(sample), time.time()), arrived, False))
 
     def _to_inbox(self, item: tuple[bytes, bool, float, bool]) -> None:
-        """Queue a sample for the worker, never waiting (on Zenoh's thread)."""
+        """Queue a sample for the worker, never waiting (on Zenoh's thread). One that comes
+        after close (a callback Zenoh was already running as its subscriber was undeclared)
+        is counted ``dropped``, not left in an inbox nobody reads."""
+        if self._closed.is_set():
+            self._count("dropped")
+            return
         try:
             self._inbox.put_nowait(item)
         except queue.Full:

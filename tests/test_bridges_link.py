@@ -237,6 +237,9 @@ def test_an_unbounded_inbox_loses_nothing_behind_a_slow_callback_stamps_arrivals
             t.join(10)
         assert not reader._worker.is_alive() and not bounded._worker.is_alive()
         assert len(seen) == 21 and reader.stats["dropped"] == 9, (len(seen), reader.stats)
+        # a sample from a Zenoh callback that outlived the undeclare: counted, not left queued
+        reader._to_inbox((vehicle.pack(heartbeat(vehicle)), False, time.monotonic(), False))
+        assert reader.stats["dropped"] == 10 and reader.backlog["queued"] == 0, (reader.stats, reader.backlog)
     finally:
         release.set()
         for link in links:
