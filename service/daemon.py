@@ -657,13 +657,14 @@ class Service:
         update included); only a sample that comes while the service stops, or after its
         worker ended, is dropped (counted in ``dropped``). The service is *behind* from the
         first such wait until its worker next finds the queue empty (:meth:`behind_until`)."""
+        if self._stop.is_set() or self._alive < 0:   # stopping, or the worker has ended: nothing will take it
+            self.dropped += 1
+            return
         try:
             self._queue.put_nowait(item)
             return
         except queue.Full:
-            if self._stop.is_set():   # stopping: nothing will take it
-                self.dropped += 1
-                return
+            pass
         with self._push_lock:
             self._waiting += 1
             self.pushed_back += 1
@@ -710,7 +711,10 @@ class Service:
         still keeps the link alive (ServiceCore.tick); then it goes to the worker like every
         input, with its stamp (the vehicle's state is judged on when its messages came, not
         on when a worker behind on its input took them)."""
-        link = self.links[vehicle]
+        link = self.links.get(vehicle)
+        if link is None:   # a frame its link's thread still delivers after the service's teardown
+            self.dropped += 1
+            return
         arrived = link.arrived
         if msg.get_type() == "HEARTBEAT" and autopilot.from_autopilot(msg, vehicle, self.config.autopilot_component) \
                 and autopilot.not_rover(msg) is None:   # what the worker takes as its heartbeat (handle_mavlink)
@@ -864,6 +868,28 @@ class Service:
             log.exception("service worker died: %s", exc)
         finally:
             self._alive = -1e9
+            self._drop_left()
+
+    def _drop_left(self) -> None:
+        """The worker has ended: what its queue (and the room beside it) still holds is never
+        handled: counted ``dropped``; a request among it is answered with an error."""
+        left = list(self._counts)
+        self._counts.clear()
+        while True:
+            try:
+                left.append(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        for item in left:
+            if item[0] == "query":
+                if self._take_query(item[4]):
+                    why = f"service/{item[1]}: not answered, nothing done: the service is stopping"
+                    try:
+                        item[2].reply_err(json.dumps({"ok": False, "error": why}).encode())
+                        item[2].drop()
+                    except zenoh.ZError:   # its querier gone, or the session closing
+                        pass
+            self.dropped += 1
 
     def _handle(self, core: ServiceCore, item: tuple, now: float) -> None:
         kind = item[0]

@@ -187,3 +187,41 @@ def test_a_full_input_queue_holds_the_links_thread_not_zenoh_reads_are_answered_
     assert counters["rejected.config"] >= 1, counters
     assert taken == [i % 256 for i in range(300)], taken[:20]   # every frame, in order (seq wraps at 256)
     assert dropped == 0 and link_stats["dropped"] == 0 and link_stats["missed"] == 0, link_stats
+
+
+def test_what_the_worker_leaves_queued_as_the_service_stops_is_counted_dropped(tmp_path):
+    """The worker made slow (0.05 s a MAVLink message) and its batch small: 100 frames the
+    link decoded wait in the worker's queue as the service stops. Each is either handled or
+    counted ``dropped`` (the worker's leftovers, one handed on after it stopped, one a link's
+    thread delivers after the teardown), never lost uncounted; none of the 100 lost by the link."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "journal.db"))
+    taken = []
+    try:
+        svc = Service(config, session=pair.a).start()
+        handle = svc.core.handle_mavlink
+
+        def slowed(*args, **kwargs):   # the worker's handling made slow by the test
+            time.sleep(0.05)
+            taken.append(args[1].get_seq())
+            return handle(*args, **kwargs)
+
+        svc.core.handle_mavlink = slowed
+        svc.drain_batch = 4
+        link = svc.links[1]
+        vehicle = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
+        assert vehicle.wait_for_peer(10.0)
+        for i in range(100):
+            vehicle.send(vehicle.mav.local_position_ned_encode(i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        assert wait_until(lambda: link.stats["received"] == 100, 10), link.stats
+        svc.stop()
+        late = vehicle.mav.local_position_ned_encode(100, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        svc._enqueue(("mavlink", 1, late, False, 0.0))   # handed on after the worker stopped
+        svc._on_mavlink(1, late)   # delivered by a link's thread still running after the teardown
+        vehicle.close()
+    finally:
+        pair.b.close()
+        pair.a.close()
+    assert len(taken) < 100, len(taken)   # the premise: the worker left some queued
+    assert len(taken) + svc.dropped == 102, (len(taken), svc.dropped)
+    assert link.stats["dropped"] == 0, link.stats
