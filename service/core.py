@@ -394,9 +394,14 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         heartbeat_timeout is not decoded yet. Its frames are decoded in arrival order, so once
         every one of them is, a silence past the timeout is sure. Held at most
         ``backlog_grace`` s past the timeout, as the service's own backlog (:meth:`_waited`)."""
-        timeout = self.config.heartbeat_timeout
+        return self._undecoded_before(vs, heard + self.config.heartbeat_timeout, now)
+
+    def _undecoded_before(self, vs: VehicleState, deadline: float, now: float) -> bool:
+        """A frame of ``vs`` that arrived before ``deadline`` (clock s) is not decoded yet on
+        its link's thread (:attr:`undelivered_since`): what a verdict due at ``deadline``
+        waits for may be among them. True at most ``backlog_grace`` s past the deadline."""
         oldest = self.undelivered_since(vs.vehicle)
-        return oldest is not None and oldest <= heard + timeout and now - heard <= timeout + self.config.backlog_grace
+        return oldest is not None and oldest <= deadline and now - deadline <= self.config.backlog_grace
 
     def _looked(self, vs: VehicleState, now: float, staged: bool = False) -> bool:
         """The vehicle's first look before its first move: the estimator has a bearing of

@@ -215,13 +215,15 @@ class BearingIntake:
         keep = []
         # a vehicle's telemetry comes every `period` s (its own clock): a bearing may lead the
         # newest sample by up to that and wait up to twice it for the next; nothing is judged
-        # while the service is behind on its input (the releasing sample may be queued)
+        # while the service is behind on its input (the releasing sample may be queued), nor
+        # while a frame of the vehicle's that arrived before the wait ended is still undecoded
+        # on its link's thread (it may be that sample)
         period = vs.telemetry_period() or UNKNOWN_TELEMETRY_PERIOD
         wait, allowed = max(HOLD_TIMEOUT, 2.0 * period), _reach(vs)
         for wall, b in sorted(vs.held, key=lambda wb: wb[1].time):
             if b.time <= vs.telemetry_time + 1e-9 or force:
                 self._stage(vs, b)
-            elif now - wall > wait and not self.input_behind:
+            elif now - wall > wait and not self.input_behind and not self._undecoded_before(vs, wall + wait, now):
                 # still ahead of the telemetry: staged, it would put the vehicle's newest pose
                 # (the association point of every sensor of the vehicle) at a time no sample
                 # has reached, so its other bearings would go onto that stale pose or be refused

@@ -273,6 +273,36 @@ def test_a_config_trial_does_not_pay_for_the_estimators_range_floor(tmp_path, mo
         journal.close()
 
 
+def test_a_held_bearing_waits_past_its_timeout_while_its_vehicles_link_has_an_older_frame_undecoded(tmp_path):
+    """The telemetry that places a held bearing may be waiting on the link's thread (its
+    inbox deep, the thread short of CPU) while the worker's queue is empty: while a frame of
+    the vehicle's that arrived before the hold's wait ended is undecoded (the link's
+    ``undelivered_since``), the bearing is not refused; the sample, once decoded, places
+    it. A link whose thread stays stuck holds a bearing at most ``backlog_grace`` s past its
+    wait, then it is refused as before."""
+    core, journal = _core(tmp_path)     # telemetry at 1.0 s, at (0, 0)
+    try:
+        mav = _mav(1)
+        undecoded = [11.0]   # a frame that arrived at 11 s (clock), not decoded yet
+        core.undelivered_since = lambda vehicle: undecoded[0] if vehicle == 1 else None
+        core.handle_bearing_payload(1, _b(3.0, 0.4, 1), 10.0)     # 2 s ahead: held, its wait 2 s
+        core.tick(12.5)   # past the wait: refused before, as still ahead of the telemetry
+        assert core.counters["bearing.ahead_of_telemetry"] == 0 and core.vehicles[1].held
+        core.handle_mavlink(1, _wire(mav, mav.local_position_ned_encode(3000, 0.0, 0.0, 0, 0, 0, 0)), 12.6)
+        undecoded[0] = None
+        core.flush(12.6)
+        assert [e.payload["seq"] for e in journal.events(("bearing",))] == [1] and not core.vehicles[1].held
+        # the thread stuck: a bearing 3 s ahead of the newest sample (its wait: two 2 s periods)
+        undecoded[0] = 12.7
+        core.handle_bearing_payload(1, _b(6.0, 0.4, 2), 13.0)
+        core.tick(13.0 + 4.0 + core.config.backlog_grace - 0.5)
+        assert core.counters["bearing.ahead_of_telemetry"] == 0 and core.vehicles[1].held
+        core.tick(13.0 + 4.0 + core.config.backlog_grace + 0.5)
+        assert core.counters["bearing.ahead_of_telemetry"] == 1 and not core.vehicles[1].held
+    finally:
+        journal.close()
+
+
 def test_a_bearing_still_ahead_of_the_telemetry_at_its_hold_timeout_moves_no_pose(tmp_path):
     """A bearing stamped 2 s ahead of the vehicle's telemetry is held, and refused (counted)
     when it is still ahead at HOLD_TIMEOUT: it never puts the newest pose in the future, so
