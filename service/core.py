@@ -373,12 +373,15 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
     def _can_plan(self, vs: VehicleState, now: float, blind: bool = False) -> bool:
         """``vs`` is to be planned now; ``blind``: even if it has already made
         ``max_moves_without_bearing`` moves in a row without a new bearing (then
-        :meth:`_plan_and_send` holds it instead). With rounds, nothing is planned beside a
+        :meth:`_plan_and_send` holds it instead). Not while a bearing of its own is staged:
+        the coming update applies it, then plans the vehicle on it (:meth:`flush`; a hand-back
+        or a re-plan between the two would miss it). With rounds, nothing is planned beside a
         round held open (its flush plans them all) nor before every vehicle's first look
         (the first round)."""
         return (vs.phase == Phase.IDLE and vs.link == Link.READY and vs.control == Control.SERVICE
                 and self.mission == Mission.RUNNING and bool(vs.telemetry) and not self.input_behind
                 and not self.closing
+                and not any(kind == "bearing" and v == vs.vehicle for kind, v, _ev in self._staged)
                 and self._looked(vs, now) and (blind or not vs.starved(self.config.max_moves_without_bearing))
                 and not (self.config.rounds and (self._staged or self._round_open(now, steps=False))))
 

@@ -394,6 +394,41 @@ def test_a_bearing_taken_while_the_operator_has_the_vehicle_is_kept_and_complete
         rig.journal.close()
 
 
+def test_a_vehicle_handed_back_with_a_bearing_of_its_own_waiting_is_planned_on_that_bearing(tmp_path):
+    """Its operator drove it 3 m off and hands it back; a bearing it took there is staged
+    (not yet in the estimate) when its GUIDED shows: the plan waits for the update that
+    applies the bearing (the worker's next flush), so it is scored on it, not on the
+    estimate without it; the update's planning sample is journaled with it (a restart
+    makes the same plan)."""
+    rig = _driven(tmp_path, steps=30)   # the source estimated: the rule plans (no fallback)
+    try:
+        vs, core = rig.core.vehicles[1], rig.core
+        rig.heartbeat(1, MANUAL, True)
+        assert vs.control == "paused-by-operator", vs.control_reason
+        rig.pos[1] = (rig.pos[1][0] + 3.0, rig.pos[1][1])
+        _heard(rig, 1, MANUAL, True, seconds=1.0)
+        assert core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
+        _heard(rig, 1, MANUAL, True, seconds=1.0)   # its clock goes on: GUIDED asked
+        assert SET_GUIDED in _modes_sent(rig, 1)[-1:]
+        x, y = rig.pos[1]
+        n, targets = len(core.est.bearings), core.counters["command.target"]
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=rig.t_ms[1] / 1000, azimuth=math.atan2(1 - y, -x),
+                                               frame="world", sigma=0.1).to_bytes(), rig.now)
+        rig.heartbeat(1, GUIDED, True)   # ready, before the worker's next flush
+        assert vs.link == "ready" and len(core.est.bearings) == n
+        assert (vs.phase, core.counters["command.target"]) == ("idle", targets), "planned without its bearing"
+        core.tick(rig.now)   # the update applies the bearing, then plans
+        assert len(core.est.bearings) == n + 1 and vs.phase == "moving"
+        assert core.counters["command.target"] == targets + 1
+        from_there, _from_pose = rule_headings_from_where_it_is(core, vs)
+        assert vs.heading == pytest.approx(from_there, abs=1e-9), (vs.heading, from_there)
+        with Journal(rig.config.journal) as j:
+            update = [e.payload for e in j.events(("update",))][-1]
+        assert "1" in update.get("plan_from", {}), update   # a restart replans it from the same sample
+    finally:
+        rig.journal.close()
+
+
 def test_resume_with_a_vehicle_hands_back_that_vehicle_alone(tmp_path):
     rig = _driven(tmp_path, vehicles=(1, 2), steps=2)
     core = rig.core
