@@ -304,12 +304,17 @@ class VehicleState:
     own_targets: deque = field(default_factory=lambda: deque(maxlen=OWN_TARGETS))
     own_target_wall: float | None = None   # wall s the first of them was sent
     target_shown: bool = False       # a report has shown one of them
-    #: wall s until which no target is sent, waiting for the vehicle to report its destination
-    #: (after an outage: its link lost, or the service down, in GUIDED the whole time): one the
-    #: service did not send is an operator's "fly to here" made meanwhile, which a target
-    #: sent first would overwrite unseen; None: no wait (also once the vehicle leaves GUIDED/armed
-    #: or is its operator's: its next GUIDED is judged by that mode change)
+    #: clock s (of arrivals, the transport's stamps) until which no target is sent, waiting for
+    #: the vehicle to report its destination (after an outage: its link lost, or the service
+    #: down, in GUIDED the whole time): one the service did not send is an operator's "fly to
+    #: here" made meanwhile, which a target sent first would overwrite unseen; it ends once an
+    #: input of the vehicle that arrived after it is taken (:attr:`arrived_last`: a report that
+    #: arrived before it has been taken by then, whenever a stalled worker took them); None: no
+    #: wait (also once the vehicle leaves GUIDED/armed or is its operator's: its next GUIDED is
+    #: judged by that mode change)
     report_gate: float | None = None
+    #: clock s the newest message of its autopilot the service took arrived (the transport's stamp)
+    arrived_last: float = -math.inf
     #: clock s the vehicle's latest reported destination (POSITION_TARGET_*) arrived, None: none
     #: since the service heard it (its SRn_EXT_STAT may be 0); against :attr:`back_wall`
     report_wall: float | None = None
@@ -644,6 +649,7 @@ class VehicleControl:
                 return
             vs.not_rover = None
         vs.catching_up = late
+        vs.arrived_last = max(vs.arrived_last, arrived)
         if late:
             self.counters["mavlink.late"] += 1
         self.counters[f"mavlink.{msg.get_type()}"] += 1
@@ -1085,7 +1091,7 @@ class VehicleControl:
                 vs.back_wall, vs.back_after_restart = arrived, restored
                 if self.config.target_reports and vs.own_targets and guided and vs.control == Control.SERVICE:
                     # its destination may be an operator's now: seen before any target is sent
-                    vs.report_gate = now + self.config.heartbeat_timeout
+                    vs.report_gate = arrived + self.config.heartbeat_timeout
                     vs.gate_expects_report = vs.report_wall is not None
                     self.counters["vehicle.target_report_awaited"] += 1
                     if vs.origin is None:   # a geodetic report is placed through its EKF origin: ask now
@@ -1347,12 +1353,14 @@ class VehicleControl:
     def _report_gate_open(self, vs: VehicleState, now: float) -> bool:
         """No wait for the vehicle's reported destination (:attr:`VehicleState.report_gate`)
         holds its targets back: none was set, or its time ran out without the report (then
-        it is cleared and counted, and targets go as before it). False also when no report
-        at all came from a vehicle that reported one before the outage: then it is its
-        operator's (``vehicle.destination_cleared``)."""
+        it is cleared and counted, and targets go as before it). Its time runs on the
+        arrivals: it is out once an input of the vehicle that arrived after it was taken, so
+        a worker that stalled does not end it before it took a report that came in time.
+        False also when no report at all came from a vehicle that reported one before the
+        outage: then it is its operator's (``vehicle.destination_cleared``)."""
         if vs.report_gate is None:
             return True
-        if now < vs.report_gate:
+        if vs.arrived_last < vs.report_gate:
             return False
         vs.report_gate = None
         if vs.ack_unexplained is not None:

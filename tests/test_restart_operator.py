@@ -599,6 +599,58 @@ def test_a_vehicle_that_reported_its_destination_and_reports_none_after_a_lost_l
         rig.journal.close()
 
 
+@pytest.mark.parametrize("reported", [True, False])
+def test_the_wait_for_a_report_after_a_lost_link_ends_by_the_arrivals_not_by_a_stalled_worker(tmp_path, reported):
+    """Back from a lost link (a vehicle that streams its destination), the worker stalls
+    longer than the wait (heartbeat_timeout) right after it took the heartbeat that brought
+    the link back, then takes what queued meanwhile, in order: the 1 Hz heartbeats and
+    telemetry, and the vehicle's report 0.5 s after that heartbeat. The report arrived within
+    the wait: the vehicle is the service's and its target goes again, not paused as its
+    operator's by a wait counted on the stalled worker's clock. Without the report
+    (``reported`` False) the wait ends with the first input taken that arrived after it: its
+    operator's, as without a stall."""
+    rig = _driven(tmp_path)
+    try:
+        vs, c = rig.core.vehicles[1], rig.core.counters
+        x, y = rig.pos[1]
+        rig.pos[1] = (x - 3.0, y)   # on its way: not yet at its target
+        rig.report(1)   # it streams its destination (SRn_EXT_STAT > 0)
+        _lose_link(rig)
+        sent, timeout = _targets(rig), rig.config.heartbeat_timeout
+        tx, ty = vs.target
+        t0, ms0 = rig.now, rig.t_ms[1]
+
+        def heartbeat():
+            return rig.mav[1].heartbeat_encode(10, 3, 1 | 128, GUIDED, 4)
+
+        def position(dt: float):
+            return rig.mav[1].local_position_ned_encode(ms0 + int(1000 * dt), *rig.pos[1], 0, 0, 0, 0)
+
+        rig.core.handle_mavlink(1, _frame(rig, 1, heartbeat()), t0, arrived=t0)   # back
+        assert vs.report_gate is not None and vs.gate_expects_report
+        queued = [(0.2, position(0.2))]
+        if reported:
+            queued.append((0.5, rig.mav[1].position_target_local_ned_encode(ms0 + 500, 1, 3580, tx, ty, 0, 0, 0, 0,
+                                                                            0, 0, 0, 0, 0)))
+        for k in range(1, 5):
+            queued += [(k, heartbeat()), (k + 0.2, position(k + 0.2))]
+        rig.now = t0 + timeout + 1.5   # the worker stalled until now
+        for dt, m in queued:
+            if dt == timeout and not reported:   # all that arrived within the wait taken: still waiting
+                assert vs.control == "service" and _targets(rig) == sent and vs.report_gate is not None
+            rig.core.handle_mavlink(1, _frame(rig, 1, m), rig.now, arrived=t0 + dt)
+        rig.core.tick(rig.now)
+        if reported:
+            assert vs.control == "service", vs.control_reason
+            assert _targets(rig) == sent + 1 and c["vehicle.destination_cleared"] == 0
+        else:
+            assert vs.control == "paused-by-operator" and "reports no destination" in vs.control_reason, \
+                vs.control_reason
+            assert _targets(rig) == sent and c["vehicle.destination_cleared"] == 1
+    finally:
+        rig.journal.close()
+
+
 @pytest.mark.parametrize("meanwhile", ["an operator took it", "the mission stopped"])
 def test_the_wait_for_a_report_ends_when_the_vehicle_leaves_guided_and_a_resume_drives_it(tmp_path, meanwhile):
     """Back from a lost link, the vehicle awaits its report; before one comes it leaves
