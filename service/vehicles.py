@@ -340,9 +340,10 @@ class VehicleState:
     back_since: float | None = None  # arrival (clock s) of the first of the samples on a restarted clock
     #: a change the service did not make that looks like a boot (disarmed, out of GUIDED, in a
     #: heartbeat after BOOT_SILENCE s without one or with its telemetry behind its newest):
-    #: (the reason it is its operator's if it is not a reboot, wall s); judged by its clock
+    #: (the reason it is its operator's if it is not a reboot, wall s, vehicle clock s of its
+    #: newest sample then: when its operator took it, if so); judged by its clock
     #: (:meth:`VehicleControl._judge_boot_like`)
-    boot_like: tuple[str, float] | None = None
+    boot_like: tuple[str, float, float] | None = None
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
     #: arrivals (clock s) of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
@@ -1133,7 +1134,7 @@ class VehicleControl:
                     # INITIAL_MODE), after a silence or with its telemetry gone back: its clock
                     # tells a reboot from a ground station's change; nothing is sent until it does
                     # (no command before a telemetry sample in order, no on_complete action)
-                    vs.boot_like, vs.clock_checked = (reason, now), False
+                    vs.boot_like, vs.clock_checked = (reason, now, vs.newest_time), False
                     self.counters["vehicle.boot_like_change"] += 1
                 else:
                     self._operator_takeover(vs, reason)   # journaled before the link changes below
@@ -1227,13 +1228,13 @@ class VehicleControl:
         telemetry sample at all since (none behind its newest either: that is a reboot being
         confirmed, :meth:`_clock_back`); without, at once (a sample in order came: its clock went
         on). Not a reboot, the change is its operator's, as any the service did not make."""
-        reason, wall = vs.boot_like
+        reason, wall, since = vs.boot_like
         if now is not None and (vs.back_since is not None or self._waited(wall, now) <= max(
                 BOOT_LIKE_WAIT, 2.0 * vs.telemetry_period())):
             return
         vs.boot_like = None
         if vs.link != Link.REBOOTED:
-            self._operator_takeover(vs, reason)
+            self._operator_takeover(vs, reason, since=since)   # taken at the heartbeat that showed it
 
     def _went_on_after_falling_behind(self, vs: VehicleState, now: float) -> None:
         """Its telemetry is in order again after samples behind the newest (the sample that
@@ -1604,15 +1605,18 @@ class VehicleControl:
         return self._commanding(vs) or (vs.control == Control.SERVICE and vs.link in (Link.READY, Link.CONFIGURING)
                                         and self.mission == Mission.STOPPED)
 
-    def _operator_takeover(self, vs: VehicleState, reason: str) -> None:
-        """A ground station took ``vs`` over: stop commanding it at once (journaled)."""
+    def _operator_takeover(self, vs: VehicleState, reason: str, since: float | None = None) -> None:
+        """A ground station took ``vs`` over: stop commanding it at once (journaled). ``since``:
+        vehicle clock s it was taken at (:attr:`VehicleState.operator_since`; default its newest
+        sample now)."""
         if vs.control == Control.OPERATOR:
             vs.report_gate, vs.ack_unexplained = None, None   # an operator's: nothing to wait for
             return
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason},
                             vehicle=vs.vehicle)
         vs.report_gate, vs.ack_unexplained = None, None
-        vs.control, vs.control_reason, vs.operator_since = Control.OPERATOR, reason, vs.newest_time
+        vs.control, vs.control_reason = Control.OPERATOR, reason
+        vs.operator_since = vs.newest_time if since is None else since
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
         self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "

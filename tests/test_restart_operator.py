@@ -394,6 +394,42 @@ def test_a_bearing_taken_while_the_operator_has_the_vehicle_is_kept_and_complete
         rig.journal.close()
 
 
+@pytest.mark.parametrize("when,completes", [(0.25, False), (0.0, True)])
+def test_a_takeover_that_looked_like_a_boot_is_taken_at_its_heartbeat_not_when_its_clock_showed_no_reboot(
+        tmp_path, when, completes):
+    """At the service's target, awaiting its bearing, the vehicle's heartbeat falls silent
+    2 s, then shows MANUAL, disarmed (a boot's look): nothing is decided until a telemetry
+    sample in order shows its clock went on, 0.5 s of its clock later. The takeover is
+    then its operator's, taken at that heartbeat: a bearing of 0.25 s after it (before the
+    sample that judged it) completes no step; the step's own, taken at the arrival, does."""
+    rig = _driven(tmp_path)
+    try:
+        vs = rig.core.vehicles[1]
+        rig.t_ms[1] += 100
+        rig.now += 0.05
+        rig.position(1)   # at the target
+        assert vs.phase == "awaiting-bearing"
+        at, steps = rig.t_ms[1], vs.steps
+        rig.now += 2.0   # its heartbeat silent (not yet lost)
+        rig.heartbeat(1, MANUAL, False)
+        assert vs.boot_like is not None and vs.control == "service"
+        rig.t_ms[1] += 500
+        rig.now += 0.5
+        rig.position(1)   # its clock went on: no reboot, its operator's
+        assert vs.boot_like is None and vs.control == "paused-by-operator", vs.control_reason
+        x, y = rig.pos[1]
+        t = at / 1000 + when
+        rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=math.atan2(1 - y, -x),
+                                                   frame="world", sigma=0.1).to_bytes(), rig.now)
+        rig.core.tick(rig.now)
+        with Journal(rig.config.journal) as j:
+            last = [e.payload for e in j.events(("bearing",))][-1]
+        assert (last["time"], last["completes_step"]) == (pytest.approx(t), completes), last
+        assert vs.steps == steps + completes
+    finally:
+        rig.journal.close()
+
+
 def test_a_vehicle_handed_back_with_a_bearing_of_its_own_waiting_is_planned_on_that_bearing(tmp_path):
     """Its operator drove it 3 m off and hands it back; a bearing it took there is staged
     (not yet in the estimate) when its GUIDED shows: the plan waits for the update that
