@@ -488,9 +488,11 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         and its label (the criterion used or the fallback's mode)."""
         c = config or self.config
         rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
-        # other vehicles' pending moves: their targets, measured there as predicted
+        # other vehicles' pending moves: their targets, measured there as predicted (not one an
+        # operator has: what it does is no step of the service's, and the move is given up)
         pending = [o.target for o in self.vehicles.values()
-                   if o is not vs and o.target is not None and o.phase in (Phase.MOVING, Phase.AWAITING_BEARING)]
+                   if o is not vs and o.target is not None and o.phase in (Phase.MOVING, Phase.AWAITING_BEARING)
+                   and o.control == Control.SERVICE]
         sc = self.mission_model
         know = knowledge_from_estimator(self.est, self.snapshot, vs.vehicle, rule, step=self._step(),
                                         motion=sc.motion_noise, bearing_std=sc.bearing_std,

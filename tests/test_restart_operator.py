@@ -62,7 +62,8 @@ def rule_headings_from_where_it_is(core, vs) -> tuple[float, float]:
     k = len(core.est.tracks[vs.vehicle].poses) - 1
     at = vs.pose_beliefs[k - (len(vs.pose_times) - len(vs.pose_beliefs))]
     pending = [o.target for o in core.vehicles.values()
-               if o is not vs and o.target is not None and o.phase in ("moving", "awaiting-bearing")]
+               if o is not vs and o.target is not None and o.phase in ("moving", "awaiting-bearing")
+               and o.control == "service"]
     know = knowledge_from_estimator(core.est, core.snapshot, vs.vehicle, rule, step=core._step(),
                                     motion=sc.motion_noise, bearing_std=sc.bearing_std,
                                     model_sigma=sc.model_sigma, pending=pending,
@@ -461,6 +462,40 @@ def test_a_vehicle_handed_back_with_a_bearing_of_its_own_waiting_is_planned_on_t
         with Journal(rig.config.journal) as j:
             update = [e.payload for e in j.events(("update",))][-1]
         assert "1" in update.get("plan_from", {}), update   # a restart replans it from the same sample
+    finally:
+        rig.journal.close()
+
+
+def test_in_a_fleet_the_others_are_not_planned_on_the_move_of_a_vehicle_its_operator_has(tmp_path):
+    """Vehicle 2 is taken on its way to its target (MANUAL): that move is no longer the
+    service's (no arrival, no step; given up at the resume), so vehicle 1's next plan does
+    not count on a bearing to be taken there (the decision rule's pending moves: only
+    those of vehicles the service drives)."""
+    rig = _driven(tmp_path, vehicles=(1, 2), steps=15)   # the source estimated: the rule plans
+    try:
+        core = rig.core
+        one, two = core.vehicles[1], core.vehicles[2]
+        assert two.phase == "moving" and two.target is not None
+        rig.heartbeat(2, MANUAL, True)
+        assert two.control == "paused-by-operator", two.control_reason
+        rig.step(1)
+        assert one.phase == "moving" and core.last_plan[1].criterion and not core.last_plan[1].criterion.startswith(
+            "fallback"), core.last_plan[1]
+        c, sc = core.config, core.mission_model
+        rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
+
+        def decision(pending):   # vehicle 1's decision on the estimate it was planned on
+            know = knowledge_from_estimator(core.est, core.snapshot, 1, rule, step=core._step(),
+                                            motion=sc.motion_noise, bearing_std=sc.bearing_std,
+                                            model_sigma=sc.model_sigma, pending=pending,
+                                            moved=core._moved_since_pose(one))
+            return next_heading(know, rule)
+
+        alone, beside = decision([]), decision([two.target])
+        assert alone.score != pytest.approx(beside.score, rel=1e-9)   # the test tells the two apart
+        plan = core.last_plan[1]
+        assert (plan.heading, plan.score) == (pytest.approx(alone.heading, abs=1e-12),
+                                              pytest.approx(alone.score, rel=1e-12)), (plan, alone, beside)
     finally:
         rig.journal.close()
 
