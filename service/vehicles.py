@@ -304,12 +304,17 @@ class VehicleState:
     own_targets: deque = field(default_factory=lambda: deque(maxlen=OWN_TARGETS))
     own_target_wall: float | None = None   # wall s the first of them was sent
     target_shown: bool = False       # a report has shown one of them
-    #: wall s until which no target is sent, waiting for the vehicle to report its destination
-    #: (after an outage: its link lost, or the service down, in GUIDED the whole time): one the
-    #: service did not send is an operator's "fly to here" made meanwhile, which a target
-    #: sent first would overwrite unseen; None: no wait (also once the vehicle leaves GUIDED/armed
-    #: or is its operator's: its next GUIDED is judged by that mode change)
+    #: clock s (of arrivals, the transport's stamps) until which no target is sent, waiting for
+    #: the vehicle to report its destination (after an outage: its link lost, or the service
+    #: down, in GUIDED the whole time): one the service did not send is an operator's "fly to
+    #: here" made meanwhile, which a target sent first would overwrite unseen; it ends once an
+    #: input of the vehicle that arrived after it is taken (:attr:`arrived_last`: a report that
+    #: arrived before it has been taken by then, whenever a stalled worker took them); None: no
+    #: wait (also once the vehicle leaves GUIDED/armed or is its operator's: its next GUIDED is
+    #: judged by that mode change)
     report_gate: float | None = None
+    #: clock s the newest message of its autopilot the service took arrived (the transport's stamp)
+    arrived_last: float = -math.inf
     #: clock s the vehicle's latest reported destination (POSITION_TARGET_*) arrived, None: none
     #: since the service heard it (its SRn_EXT_STAT may be 0); against :attr:`back_wall`
     report_wall: float | None = None
@@ -335,9 +340,10 @@ class VehicleState:
     back_since: float | None = None  # arrival (clock s) of the first of the samples on a restarted clock
     #: a change the service did not make that looks like a boot (disarmed, out of GUIDED, in a
     #: heartbeat after BOOT_SILENCE s without one or with its telemetry behind its newest):
-    #: (the reason it is its operator's if it is not a reboot, wall s); judged by its clock
+    #: (the reason it is its operator's if it is not a reboot, wall s, vehicle clock s of its
+    #: newest sample then: when its operator took it, if so); judged by its clock
     #: (:meth:`VehicleControl._judge_boot_like`)
-    boot_like: tuple[str, float] | None = None
+    boot_like: tuple[str, float, float] | None = None
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
     #: arrivals (clock s) of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
@@ -644,6 +650,7 @@ class VehicleControl:
                 return
             vs.not_rover = None
         vs.catching_up = late
+        vs.arrived_last = max(vs.arrived_last, arrived)
         if late:
             self.counters["mavlink.late"] += 1
         self.counters[f"mavlink.{msg.get_type()}"] += 1
@@ -1085,7 +1092,7 @@ class VehicleControl:
                 vs.back_wall, vs.back_after_restart = arrived, restored
                 if self.config.target_reports and vs.own_targets and guided and vs.control == Control.SERVICE:
                     # its destination may be an operator's now: seen before any target is sent
-                    vs.report_gate = now + self.config.heartbeat_timeout
+                    vs.report_gate = arrived + self.config.heartbeat_timeout
                     vs.gate_expects_report = vs.report_wall is not None
                     self.counters["vehicle.target_report_awaited"] += 1
                     if vs.origin is None:   # a geodetic report is placed through its EKF origin: ask now
@@ -1127,7 +1134,7 @@ class VehicleControl:
                     # INITIAL_MODE), after a silence or with its telemetry gone back: its clock
                     # tells a reboot from a ground station's change; nothing is sent until it does
                     # (no command before a telemetry sample in order, no on_complete action)
-                    vs.boot_like, vs.clock_checked = (reason, now), False
+                    vs.boot_like, vs.clock_checked = (reason, now, vs.newest_time), False
                     self.counters["vehicle.boot_like_change"] += 1
                 else:
                     self._operator_takeover(vs, reason)   # journaled before the link changes below
@@ -1224,13 +1231,13 @@ class VehicleControl:
         telemetry sample at all since (none behind its newest either: that is a reboot being
         confirmed, :meth:`_clock_back`); without, at once (a sample in order came: its clock went
         on). Not a reboot, the change is its operator's, as any the service did not make."""
-        reason, wall = vs.boot_like
+        reason, wall, since = vs.boot_like
         if now is not None and (vs.back_since is not None or self._waited(wall, now) <= max(
                 BOOT_LIKE_WAIT, 2.0 * vs.telemetry_period())):
             return
         vs.boot_like = None
         if vs.link != Link.REBOOTED:
-            self._operator_takeover(vs, reason)
+            self._operator_takeover(vs, reason, since=since)   # taken at the heartbeat that showed it
 
     def _went_on_after_falling_behind(self, vs: VehicleState, now: float) -> None:
         """Its telemetry is in order again after samples behind the newest (the sample that
@@ -1350,12 +1357,14 @@ class VehicleControl:
     def _report_gate_open(self, vs: VehicleState, now: float) -> bool:
         """No wait for the vehicle's reported destination (:attr:`VehicleState.report_gate`)
         holds its targets back: none was set, or its time ran out without the report (then
-        it is cleared and counted, and targets go as before it). False also when no report
-        at all came from a vehicle that reported one before the outage: then it is its
-        operator's (``vehicle.destination_cleared``)."""
+        it is cleared and counted, and targets go as before it). Its time runs on the
+        arrivals: it is out once an input of the vehicle that arrived after it was taken, so
+        a worker that stalled does not end it before it took a report that came in time.
+        False also when no report at all came from a vehicle that reported one before the
+        outage: then it is its operator's (``vehicle.destination_cleared``)."""
         if vs.report_gate is None:
             return True
-        if now < vs.report_gate:
+        if vs.arrived_last < vs.report_gate:
             return False
         vs.report_gate = None
         if vs.ack_unexplained is not None:
@@ -1599,15 +1608,18 @@ class VehicleControl:
         return self._commanding(vs) or (vs.control == Control.SERVICE and vs.link in (Link.READY, Link.CONFIGURING)
                                         and self.mission == Mission.STOPPED)
 
-    def _operator_takeover(self, vs: VehicleState, reason: str) -> None:
-        """A ground station took ``vs`` over: stop commanding it at once (journaled)."""
+    def _operator_takeover(self, vs: VehicleState, reason: str, since: float | None = None) -> None:
+        """A ground station took ``vs`` over: stop commanding it at once (journaled). ``since``:
+        vehicle clock s it was taken at (:attr:`VehicleState.operator_since`; default its newest
+        sample now)."""
         if vs.control == Control.OPERATOR:
             vs.report_gate, vs.ack_unexplained = None, None   # an operator's: nothing to wait for
             return
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason},
                             vehicle=vs.vehicle)
         vs.report_gate, vs.ack_unexplained = None, None
-        vs.control, vs.control_reason, vs.operator_since = Control.OPERATOR, reason, vs.newest_time
+        vs.control, vs.control_reason = Control.OPERATOR, reason
+        vs.operator_since = vs.newest_time if since is None else since
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
         self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "

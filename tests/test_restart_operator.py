@@ -62,7 +62,8 @@ def rule_headings_from_where_it_is(core, vs) -> tuple[float, float]:
     k = len(core.est.tracks[vs.vehicle].poses) - 1
     at = vs.pose_beliefs[k - (len(vs.pose_times) - len(vs.pose_beliefs))]
     pending = [o.target for o in core.vehicles.values()
-               if o is not vs and o.target is not None and o.phase in ("moving", "awaiting-bearing")]
+               if o is not vs and o.target is not None and o.phase in ("moving", "awaiting-bearing")
+               and o.control == "service"]
     know = knowledge_from_estimator(core.est, core.snapshot, vs.vehicle, rule, step=core._step(),
                                     motion=sc.motion_noise, bearing_std=sc.bearing_std,
                                     model_sigma=sc.model_sigma, pending=pending,
@@ -394,6 +395,111 @@ def test_a_bearing_taken_while_the_operator_has_the_vehicle_is_kept_and_complete
         rig.journal.close()
 
 
+@pytest.mark.parametrize("when,completes", [(0.25, False), (0.0, True)])
+def test_a_takeover_that_looked_like_a_boot_is_taken_at_its_heartbeat_not_when_its_clock_showed_no_reboot(
+        tmp_path, when, completes):
+    """At the service's target, awaiting its bearing, the vehicle's heartbeat falls silent
+    2 s, then shows MANUAL, disarmed (a boot's look): nothing is decided until a telemetry
+    sample in order shows its clock went on, 0.5 s of its clock later. The takeover is
+    then its operator's, taken at that heartbeat: a bearing of 0.25 s after it (before the
+    sample that judged it) completes no step; the step's own, taken at the arrival, does."""
+    rig = _driven(tmp_path)
+    try:
+        vs = rig.core.vehicles[1]
+        rig.t_ms[1] += 100
+        rig.now += 0.05
+        rig.position(1)   # at the target
+        assert vs.phase == "awaiting-bearing"
+        at, steps = rig.t_ms[1], vs.steps
+        rig.now += 2.0   # its heartbeat silent (not yet lost)
+        rig.heartbeat(1, MANUAL, False)
+        assert vs.boot_like is not None and vs.control == "service"
+        rig.t_ms[1] += 500
+        rig.now += 0.5
+        rig.position(1)   # its clock went on: no reboot, its operator's
+        assert vs.boot_like is None and vs.control == "paused-by-operator", vs.control_reason
+        x, y = rig.pos[1]
+        t = at / 1000 + when
+        rig.core.handle_bearing_payload(1, Bearing(vehicle=1, time=t, azimuth=math.atan2(1 - y, -x),
+                                                   frame="world", sigma=0.1).to_bytes(), rig.now)
+        rig.core.tick(rig.now)
+        with Journal(rig.config.journal) as j:
+            last = [e.payload for e in j.events(("bearing",))][-1]
+        assert (last["time"], last["completes_step"]) == (pytest.approx(t), completes), last
+        assert vs.steps == steps + completes
+    finally:
+        rig.journal.close()
+
+
+def test_a_vehicle_handed_back_with_a_bearing_of_its_own_waiting_is_planned_on_that_bearing(tmp_path):
+    """Its operator drove it 3 m off and hands it back; a bearing it took there is staged
+    (not yet in the estimate) when its GUIDED shows: the plan waits for the update that
+    applies the bearing (the worker's next flush), so it is scored on it, not on the
+    estimate without it; the update's planning sample is journaled with it (a restart
+    makes the same plan)."""
+    rig = _driven(tmp_path, steps=30)   # the source estimated: the rule plans (no fallback)
+    try:
+        vs, core = rig.core.vehicles[1], rig.core
+        rig.heartbeat(1, MANUAL, True)
+        assert vs.control == "paused-by-operator", vs.control_reason
+        rig.pos[1] = (rig.pos[1][0] + 3.0, rig.pos[1][1])
+        _heard(rig, 1, MANUAL, True, seconds=1.0)
+        assert core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
+        _heard(rig, 1, MANUAL, True, seconds=1.0)   # its clock goes on: GUIDED asked
+        assert SET_GUIDED in _modes_sent(rig, 1)[-1:]
+        x, y = rig.pos[1]
+        n, targets = len(core.est.bearings), core.counters["command.target"]
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=rig.t_ms[1] / 1000, azimuth=math.atan2(1 - y, -x),
+                                               frame="world", sigma=0.1).to_bytes(), rig.now)
+        rig.heartbeat(1, GUIDED, True)   # ready, before the worker's next flush
+        assert vs.link == "ready" and len(core.est.bearings) == n
+        assert (vs.phase, core.counters["command.target"]) == ("idle", targets), "planned without its bearing"
+        core.tick(rig.now)   # the update applies the bearing, then plans
+        assert len(core.est.bearings) == n + 1 and vs.phase == "moving"
+        assert core.counters["command.target"] == targets + 1
+        from_there, _from_pose = rule_headings_from_where_it_is(core, vs)
+        assert vs.heading == pytest.approx(from_there, abs=1e-9), (vs.heading, from_there)
+        with Journal(rig.config.journal) as j:
+            update = [e.payload for e in j.events(("update",))][-1]
+        assert "1" in update.get("plan_from", {}), update   # a restart replans it from the same sample
+    finally:
+        rig.journal.close()
+
+
+def test_in_a_fleet_the_others_are_not_planned_on_the_move_of_a_vehicle_its_operator_has(tmp_path):
+    """Vehicle 2 is taken on its way to its target (MANUAL): that move is no longer the
+    service's (no arrival, no step; given up at the resume), so vehicle 1's next plan does
+    not count on a bearing to be taken there (the decision rule's pending moves: only
+    those of vehicles the service drives)."""
+    rig = _driven(tmp_path, vehicles=(1, 2), steps=15)   # the source estimated: the rule plans
+    try:
+        core = rig.core
+        one, two = core.vehicles[1], core.vehicles[2]
+        assert two.phase == "moving" and two.target is not None
+        rig.heartbeat(2, MANUAL, True)
+        assert two.control == "paused-by-operator", two.control_reason
+        rig.step(1)
+        assert one.phase == "moving" and core.last_plan[1].criterion and not core.last_plan[1].criterion.startswith(
+            "fallback"), core.last_plan[1]
+        c, sc = core.config, core.mission_model
+        rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
+
+        def decision(pending):   # vehicle 1's decision on the estimate it was planned on
+            know = knowledge_from_estimator(core.est, core.snapshot, 1, rule, step=core._step(),
+                                            motion=sc.motion_noise, bearing_std=sc.bearing_std,
+                                            model_sigma=sc.model_sigma, pending=pending,
+                                            moved=core._moved_since_pose(one))
+            return next_heading(know, rule)
+
+        alone, beside = decision([]), decision([two.target])
+        assert alone.score != pytest.approx(beside.score, rel=1e-9)   # the test tells the two apart
+        plan = core.last_plan[1]
+        assert (plan.heading, plan.score) == (pytest.approx(alone.heading, abs=1e-12),
+                                              pytest.approx(alone.score, rel=1e-12)), (plan, alone, beside)
+    finally:
+        rig.journal.close()
+
+
 def test_resume_with_a_vehicle_hands_back_that_vehicle_alone(tmp_path):
     rig = _driven(tmp_path, vehicles=(1, 2), steps=2)
     core = rig.core
@@ -560,6 +666,58 @@ def test_a_vehicle_that_reported_its_destination_and_reports_none_after_a_lost_l
             assert vs.control == "service" and rig.core.counters["vehicle.destination_cleared"] == 0
             rig.step(1)
             assert _targets(rig) > sent
+    finally:
+        rig.journal.close()
+
+
+@pytest.mark.parametrize("reported", [True, False])
+def test_the_wait_for_a_report_after_a_lost_link_ends_by_the_arrivals_not_by_a_stalled_worker(tmp_path, reported):
+    """Back from a lost link (a vehicle that streams its destination), the worker stalls
+    longer than the wait (heartbeat_timeout) right after it took the heartbeat that brought
+    the link back, then takes what queued meanwhile, in order: the 1 Hz heartbeats and
+    telemetry, and the vehicle's report 0.5 s after that heartbeat. The report arrived within
+    the wait: the vehicle is the service's and its target goes again, not paused as its
+    operator's by a wait counted on the stalled worker's clock. Without the report
+    (``reported`` False) the wait ends with the first input taken that arrived after it: its
+    operator's, as without a stall."""
+    rig = _driven(tmp_path)
+    try:
+        vs, c = rig.core.vehicles[1], rig.core.counters
+        x, y = rig.pos[1]
+        rig.pos[1] = (x - 3.0, y)   # on its way: not yet at its target
+        rig.report(1)   # it streams its destination (SRn_EXT_STAT > 0)
+        _lose_link(rig)
+        sent, timeout = _targets(rig), rig.config.heartbeat_timeout
+        tx, ty = vs.target
+        t0, ms0 = rig.now, rig.t_ms[1]
+
+        def heartbeat():
+            return rig.mav[1].heartbeat_encode(10, 3, 1 | 128, GUIDED, 4)
+
+        def position(dt: float):
+            return rig.mav[1].local_position_ned_encode(ms0 + int(1000 * dt), *rig.pos[1], 0, 0, 0, 0)
+
+        rig.core.handle_mavlink(1, _frame(rig, 1, heartbeat()), t0, arrived=t0)   # back
+        assert vs.report_gate is not None and vs.gate_expects_report
+        queued = [(0.2, position(0.2))]
+        if reported:
+            queued.append((0.5, rig.mav[1].position_target_local_ned_encode(ms0 + 500, 1, 3580, tx, ty, 0, 0, 0, 0,
+                                                                            0, 0, 0, 0, 0)))
+        for k in range(1, 5):
+            queued += [(k, heartbeat()), (k + 0.2, position(k + 0.2))]
+        rig.now = t0 + timeout + 1.5   # the worker stalled until now
+        for dt, m in queued:
+            if dt == timeout and not reported:   # all that arrived within the wait taken: still waiting
+                assert vs.control == "service" and _targets(rig) == sent and vs.report_gate is not None
+            rig.core.handle_mavlink(1, _frame(rig, 1, m), rig.now, arrived=t0 + dt)
+        rig.core.tick(rig.now)
+        if reported:
+            assert vs.control == "service", vs.control_reason
+            assert _targets(rig) == sent + 1 and c["vehicle.destination_cleared"] == 0
+        else:
+            assert vs.control == "paused-by-operator" and "reports no destination" in vs.control_reason, \
+                vs.control_reason
+            assert _targets(rig) == sent and c["vehicle.destination_cleared"] == 1
     finally:
         rig.journal.close()
 
