@@ -118,9 +118,16 @@ def test_a_stuck_link_thread_keeps_a_vehicle_whose_heartbeats_keep_arriving(rig)
     c, link = svc.core.counters, svc.links[1]
     _stick(svc, consumer)
     stuck = time.monotonic()
-    # heartbeats keep arriving, undecoded behind the stuck write, for 3x heartbeat_timeout
-    assert not wait_until(lambda: c["vehicle.heartbeat_lost"] > 0, 3 * TIMEOUT), \
-        f"declared lost {time.monotonic() - stuck:.1f} s into the stall, heartbeats still arriving"
+    # heartbeats keep arriving, undecoded behind the stuck write: the vehicle is held, not
+    # lost, up to backlog_grace past heartbeat_timeout after its last decoded heartbeat
+    # (before, it was lost at heartbeat_timeout). Timed from that heartbeat, not from when
+    # the stall took hold, which a loaded machine may make late.
+    heard = svc.core.heard_at(svc.core.vehicles[1])
+    held_until = heard + TIMEOUT + GRACE - 0.25
+    assert not wait_until(lambda: c["vehicle.heartbeat_lost"] > 0, max(held_until - time.monotonic(), 0.0)), \
+        (f"declared lost {time.monotonic() - stuck:.1f} s into the stall, "
+         f"{time.monotonic() - heard:.1f} s after the last decoded heartbeat, heartbeats still arriving")
+    assert time.monotonic() - heard > TIMEOUT + 0.5   # past where it was lost before
     assert svc.behind_until() != float("inf") and link.backlog["queued"] >= 10   # the worker is not behind
     consumer.resume()
     assert wait_until(lambda: link.backlog["queued"] == 0, 30), link.backlog
