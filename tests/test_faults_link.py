@@ -233,14 +233,16 @@ def test_the_proxy_holds_back_the_data_of_a_far_end_that_reads_slowly_and_cuts_o
 @pytest.mark.parametrize("auto_resume", [True, False])
 def test_heartbeat_lost_5s_service_stops_commanding_failsafe_holds_then_resumes(tmp_path, auto_resume):
     """A 5 s fade of the radio link (both directions): the rover's GCS failsafe (FS_GCS_ENABLE=1,
-    FS_TIMEOUT 1.5 s, FS_ACTION Hold) holds it; the service marks the vehicle lost after 3 s,
+    FS_TIMEOUT 2.5 s, FS_ACTION Hold) holds it; the service marks the vehicle lost after 3 s,
     sends no target while lost, reports it (diagnostics, health). When the link is back, with
     ``auto_resume_after_own_failsafe`` it puts the rover in GUIDED again at once; without it
     (the default) the vehicle is paused by its operator and stays in HOLD until the mission
     API resumes it. Either way the mission finishes without losing a bearing."""
     steps = 10
     # no human ground station: the service's heartbeat feeds the rover's GCS failsafe (SYSID_MYGCS)
-    rig = LinkRig(tmp_path, steps, sitl_params=(("FS_GCS_ENABLE", 1), ("FS_TIMEOUT", 1.5), ("FS_ACTION", 2),
+    # FS_TIMEOUT 2.5 s against the service's 1 Hz heartbeat: at 1.5 s (Rover's default) a
+    # heartbeat 0.5 s late on a loaded machine set the failsafe off before the fade began
+    rig = LinkRig(tmp_path, steps, sitl_params=(("FS_GCS_ENABLE", 1), ("FS_TIMEOUT", 2.5), ("FS_ACTION", 2),
                                                  ("SYSID_MYGCS", SERVICE_SYSTEM_ID)),
                   heartbeat_timeout=3.0, auto_resume_after_own_failsafe=auto_resume)
     diags = rig.diagnostics(rig.b)
@@ -251,7 +253,7 @@ def test_heartbeat_lost_5s_service_stops_commanding_failsafe_holds_then_resumes(
             rig.proxy.stall()
             t0 = time.monotonic()
             # the rover: no GCS heartbeat for FS_TIMEOUT -> failsafe, HOLD
-            assert wait_until(lambda: rig.sitl.state().failsafe and rig.sitl.state().mode == HOLD, 4)
+            assert wait_until(lambda: rig.sitl.state().failsafe and rig.sitl.state().mode == HOLD, 5)
             held_at = rig.sitl.state()
             # the service: no vehicle heartbeat for heartbeat_timeout -> lost, commanding stopped
             assert wait_until(lambda: svc.core.vehicles[1].link == "lost", 5)
