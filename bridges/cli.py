@@ -31,8 +31,7 @@ logger = logging.getLogger(__name__)
 
 def register(subparsers: Any) -> None:
     """Add ``bridge {udp,vision}`` to the robustloc command."""
-    bridge = subparsers.add_parser("bridge", help="wire-format bridges (MAVLink UDP/TCP router, camera -> bearing)",
-                                   description="Wire-format bridges between Zenoh and the outside world.")
+    bridge = subparsers.add_parser("bridge", description="Wire-format bridges between Zenoh and the outside world.")
     sub = bridge.add_subparsers(dest="bridge_command", metavar="BRIDGE", required=True)
 
     udp = sub.add_parser("udp", help="mirror a vehicle's Zenoh MAVLink keys to a UDP/TCP endpoint",

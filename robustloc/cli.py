@@ -10,24 +10,49 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import logging
 import os
 import sys
+from typing import Any, NamedTuple
 
 from robustloc import __version__
 from robustloc.errors import ConfigError, RobustlocError, UsageError
 
-#: subcommand modules, in the order they are listed by --help: (module, its commands, the
-#: extra that installs what it imports beyond the daemon's dependencies)
+class CommandModule(NamedTuple):
+    """A module that registers subcommands (``register(subparsers)``)."""
+
+    module: str
+    lines: dict[str, str]   #: each of its commands and its line in ``robustloc --help``
+    #: the extra its import needs beyond the daemon's dependencies, and that extra's modules it
+    #: imports (looked for, not imported, to list the command); a command that needs an extra
+    #: only for some of its work, like ``bridge vision``, says so when it comes to it
+    extra: str | None = None
+    needs: tuple[str, ...] = ()
+
+
+#: the subcommands, in the order --help lists them. Only the module of the command given is
+#: imported (``robustloc --help`` imports none): a command pays for its own dependencies, not
+#: for every command's (docs/performance.md).
 COMMAND_MODULES = (
-    ("robustloc.demo", ("demo",), "demo"),
-    ("robustloc.service.cli", ("serve", "replay", "router", "view"), None),
-    ("robustloc.sim.cli", ("sim",), "demo"),
-    ("robustloc.sim.compare", ("compare",), "demo"),
-    ("robustloc.bridges.cli", ("bridge",), "vision"),
-    ("robustloc.client", ("client",), None),
-    ("robustloc.export", ("export",), None),
-    ("robustloc.schemas", ("schemas",), "demo"),
+    CommandModule("robustloc.demo", {"demo": "SITL rover + service on loopback Zenoh: the paper-2016 mission"},
+                  "demo", ("tqdm", "cv2")),
+    CommandModule("robustloc.service.cli", {
+        "serve": "run the estimation service (the daemon)",
+        "router": "a Zenoh router (zenohd's runtime, for hosts without zenohd)",
+        "view": "live view in Foxglove of a running service (subscribes over Zenoh)",
+        "replay": "recompute the estimates of a journal offline and print them"}),
+    CommandModule("robustloc.sim.cli", {"sim": "run the SITL rover (MAVLink 2, ArduPilot Rover behaviour)"},
+                  "demo", ("cv2",)),
+    CommandModule("robustloc.sim.compare", {"compare": "Monte Carlo comparison of design criteria (paper Fig. 1)"},
+                  "demo", ("tqdm", "cv2")),
+    CommandModule("robustloc.bridges.cli", {"bridge": "wire-format bridges (MAVLink UDP/TCP router, camera -> "
+                                                      "bearing)"}),
+    CommandModule("robustloc.client", {"client": "talk to a running service over Zenoh: status, estimate, watch, "
+                                                 "config, mission"}),
+    CommandModule("robustloc.export", {"export": "a journal as CSV (estimates), MCAP (estimates, bearings, plans, "
+                                                 "odometry) or TUM trajectories (each vehicle, the source)"}),
+    CommandModule("robustloc.schemas", {"schemas": "write the JSON Schemas of every payload (docs/schemas/)"}),
 )
 #: third-party modules of the extras: a command that needs a missing one says which extra to install
 OPTIONAL_MODULES = {"cv2": "vision", "matplotlib": "demo", "tqdm": "demo"}
@@ -41,18 +66,55 @@ class OneLineParser(argparse.ArgumentParser):
         raise UsageError(message, self.prog)
 
 
-def _not_installed(sub, commands: tuple[str, ...], extra: str, missing: str) -> None:
-    """Register ``commands`` as ones that only say what to install."""
-    why = f"needs {missing}: pip install 'robustloc[{extra}]'"
+class _Command(OneLineParser):
+    """A subcommand as the dispatcher lists it: when argparse hands it the command's arguments
+    it imports the command's module, has it register its parsers, and parses with the real
+    one, so the command line is refused, helped or run as that parser does."""
+
+    def __init__(self, *, command: str, source: CommandModule, parent: str, **kwargs: Any) -> None:
+        super().__init__(add_help=False, **kwargs)
+        self.command, self.source, self.parent = command, source, parent
+
+    def parse_known_args(self, args=None, namespace=None):
+        sub = OneLineParser(prog=self.parent).add_subparsers(dest="command")
+        try:
+            module = importlib.import_module(self.source.module)
+        except ModuleNotFoundError as exc:
+            top = (exc.name or "").split(".")[0]
+            if top not in OPTIONAL_MODULES:
+                raise
+            _not_installed(sub, self.command, self.source.extra or OPTIONAL_MODULES[top], top)
+        else:
+            module.register(sub)
+        return sub.choices[self.command].parse_known_args(args, namespace)
+
+
+def _not_installed(sub, command: str, extra: str, missing: str) -> None:
+    """Register ``command`` as one that only says what to install."""
+    why = _needs(extra, missing)
 
     def refuse(args: argparse.Namespace) -> int:
         raise ConfigError(why)
 
-    for cmd in commands:
-        # no option prefix: every argument (flags too) is taken as text, then refused
-        p = sub.add_parser(cmd, help=f"(not installed: {why})", add_help=False, prefix_chars="\0")
-        p.add_argument("rest", nargs="*")
-        p.set_defaults(func=refuse)
+    # no option prefix: every argument (flags too) is taken as text, then refused
+    p = sub.add_parser(command, add_help=False, prefix_chars="\0")
+    p.add_argument("rest", nargs="*")
+    p.set_defaults(func=refuse)
+
+
+def _needs(extra: str, missing: str) -> str:
+    return f"needs {missing}: pip install 'robustloc[{extra}]'"
+
+
+def _first_missing(modules: tuple[str, ...]) -> str | None:
+    """The first of ``modules`` that is not installed (looked for, not imported)."""
+    for name in modules:
+        try:
+            if importlib.util.find_spec(name) is None:
+                return name
+        except (ImportError, ValueError):   # an import hook's refusal; a module set to None
+            return name
+    return None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,17 +122,12 @@ def build_parser() -> argparse.ArgumentParser:
                                      "localisation (GTSAM graph, optimal-design planner, MAVLink over Zenoh)")
     parser.add_argument("--version", action="version", version=f"robustloc {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, commands, extra in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            top = (exc.name or "").split(".")[0]
-            if top not in OPTIONAL_MODULES:
-                raise
-            _not_installed(sub, commands, extra or OPTIONAL_MODULES[top], top)
-            continue
-        module.register(sub)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Command)
+    for source in COMMAND_MODULES:
+        missing = _first_missing(source.needs)
+        for command, line in source.lines.items():
+            sub.add_parser(command, command=command, source=source, parent=parser.prog,
+                           help=line if missing is None else f"(not installed: {_needs(source.extra, missing)})")
     return parser
 
 

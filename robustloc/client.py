@@ -40,8 +40,7 @@ WATCH_POLL = 0.1   # s between checks of a watch's silence
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("client", help="talk to a running service over Zenoh: status, estimate, watch, config, "
-                                      "mission")
+    p = sub.add_parser("client")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="Zenoh key prefix (default robustloc)")
     p.add_argument("--timeout", type=float, default=10.0, help="s to wait for the service's reply (default 10)")
     add_zenoh_arguments(p)

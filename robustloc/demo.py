@@ -283,7 +283,7 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
 
 
 def register(sub: Any) -> None:
-    d = sub.add_parser("demo", help="SITL rover + service on loopback Zenoh: the paper-2016 mission")
+    d = sub.add_parser("demo")
     d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     d.add_argument("--camera", action="store_true", help="bearings from the camera through the OpenCV bridge")
     d.add_argument("--steps", type=int, default=None,

@@ -50,8 +50,7 @@ ODOMETRY_SCHEMA = {
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("export", help="a journal as CSV (estimates), MCAP (estimates, bearings, plans, odometry) "
-                                      "or TUM trajectories (each vehicle, the source)")
+    p = sub.add_parser("export")
     p.add_argument("journal", help="journal file written by serve/demo")
     p.add_argument("--format", choices=FORMATS, required=True, help="csv, mcap or tum")
     p.add_argument("--out", required=True, help="file to write (tum: FILE-vehicle-<id>.tum and FILE-source.tum "

@@ -136,7 +136,7 @@ def write_schemas(out: str | Path) -> list[Path]:
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("schemas", help="write the JSON Schemas of every payload (docs/schemas/)")
+    p = sub.add_parser("schemas")
     p.add_argument("--out", default="docs/schemas", help="directory (default docs/schemas)")
     p.set_defaults(func=run)
 

@@ -60,7 +60,7 @@ def add_allow_unknown(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("serve", help="run the estimation service (the daemon)")
+    p = sub.add_parser("serve")
     p.add_argument("--config", help="service TOML file (every key has a default; see README)")
     p.add_argument("--journal", help="SQLite journal path")
     p.add_argument("--vehicle", type=int, action="append", dest="vehicles", help="vehicle system id (repeatable)")
@@ -81,13 +81,13 @@ def register(sub: Any) -> None:
     add_foxglove_arguments(p)
     p.set_defaults(func=run_serve)
 
-    r = sub.add_parser("router", help="a Zenoh router (zenohd's runtime, for hosts without zenohd)")
+    r = sub.add_parser("router")
     r.add_argument("--config", dest="zenoh_config", metavar="FILE",
                    help="zenoh JSON5 config in router mode (service/examples/zenoh-router.json5)")
     add_zenoh_arguments(r, modes=("router",))
     r.set_defaults(func=run_router)
 
-    v = sub.add_parser("view", help="live view in Foxglove of a running service (subscribes over Zenoh)")
+    v = sub.add_parser("view")
     v.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="Zenoh key prefix (default robustloc)")
     v.add_argument("--print-layout", action="store_true",
                    help="print the Foxglove layout of these channels as JSON and exit (docs/foxglove-layout.json)")
@@ -95,7 +95,7 @@ def register(sub: Any) -> None:
     add_zenoh_arguments(v)
     v.set_defaults(func=run_view_command)
 
-    r = sub.add_parser("replay", help="recompute the estimates of a journal offline and print them")
+    r = sub.add_parser("replay")
     r.add_argument("journal", help="journal file written by serve/demo")
     r.add_argument("--config", help="service TOML file the journal was written with (noise model)")
     add_allow_unknown(r)

@@ -35,7 +35,7 @@ def _param(text: str) -> tuple[str, float]:
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
-        "sim", help="run the SITL rover (MAVLink 2, ArduPilot Rover behaviour)",
+        "sim",
         description="Software-in-the-loop rover: MAVLink 2 over Zenoh (<prefix>/<vehicle>/mavlink/{in,out}) "
                     "and/or pymavlink UDP/TCP; goniometer bearings on <prefix>/<vehicle>/bearing, "
                     "ground truth on <prefix>/sim/truth.")

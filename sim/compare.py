@@ -494,7 +494,7 @@ def _seed_list(text: str) -> tuple[int, ...]:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "compare", help="Monte Carlo comparison of design criteria (paper Fig. 1)",
+        "compare",
         description=("Monte Carlo comparison of the decision rules on one scenario (Massein et al. 2016, "
                      "§3.3, Fig. 1): every strategy drives the same simulated noise in run i, and each is "
                      "compared run by run with a baseline (paired error ratio with a bootstrap 95 % CI, "
