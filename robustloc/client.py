@@ -32,7 +32,6 @@ from robustloc.bridges.zenoh_session import (
     settings_from_args,
 )
 from robustloc.errors import ConfigError, RobustlocError, TransportError
-from robustloc.service.api import health_text
 
 MISSION_COMMANDS = ("start", "pause", "resume", "stop", "status")
 RETRY = 0.05   # s between gets while the session is still meeting the service
@@ -143,6 +142,8 @@ def run(args: argparse.Namespace) -> int:
                                               min(args.timeout, 5.0), where))
                 except TransportError:
                     raise none from None
+                # the service's API module loads the estimator (GTSAM): only here, not at every client's start
+                from robustloc.service.api import health_text
                 raise TransportError(f"the service is running but has published no estimate on "
                                      f"{keys.estimate(prefix)} yet ({health_text(health)[1]})") from None
         elif cmd == "config":
