@@ -10,6 +10,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 EXTRA_MODULES = ("cv2", "matplotlib", "tqdm", "mcap", "foxglove")
 # a process where the extras' modules do not exist (as after `pip install robustloc`): it
@@ -18,7 +20,7 @@ LEAN = f"""
 import contextlib, importlib.abc, io, json, sys
 class NotInstalled(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path, target=None):
-        if name.split(".")[0] in {EXTRA_MODULES!r}:
+        if name.split(".")[0] in json.loads(sys.argv[2]):
             raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
 sys.meta_path.insert(0, NotInstalled())
 from robustloc.cli import main
@@ -35,8 +37,9 @@ print(json.dumps(results))
 """
 
 
-def lean(*commands: list[str], cwd: Path) -> list[tuple[int, str, str]]:
-    done = subprocess.run([sys.executable, "-c", LEAN, json.dumps(commands)], capture_output=True, text=True,
+def lean(*commands: list[str], cwd: Path, missing: tuple[str, ...] = EXTRA_MODULES) -> list[tuple[int, str, str]]:
+    done = subprocess.run([sys.executable, "-c", LEAN, json.dumps(commands), json.dumps(missing)],
+                          capture_output=True, text=True,
                           timeout=120, cwd=cwd, check=False)
     assert done.returncode == 0, done.stderr
     return [tuple(r) for r in json.loads(done.stdout.splitlines()[-1])]
@@ -68,3 +71,15 @@ def test_without_the_extras_the_service_runs_and_the_rest_says_what_to_install(t
         assert code == 1 and err.count("\n") == 1, (args, err)
         assert f"pip install 'robustloc[{extra}]'" in err, (args, err)
     assert list(tmp_path.iterdir()) == [], list(tmp_path.iterdir())   # nothing written by a refusal
+
+
+@pytest.mark.parametrize("missing", [EXTRA_MODULES, ("cv2",), ("tqdm",), ("matplotlib",)])
+def test_robustloc_help_lists_as_not_installed_exactly_the_commands_that_say_so(tmp_path, missing):
+    """--help imports no command's module (docs/performance.md): the extras' modules each
+    command's import needs are the dispatcher's to say, and they must match what it imports."""
+    from robustloc.cli import COMMAND_MODULES
+    commands = [c for source in COMMAND_MODULES for c in source.lines]
+    (_, helped, _), *ran = lean(["--help"], *[[c, "--help"] for c in commands], cwd=tmp_path, missing=missing)
+    listed = {line.split()[0] for line in helped.splitlines() if "(not installed: " in line}
+    refused = {c for c, (code, _out, err) in zip(commands, ran) if code == 1 and "pip install" in err}
+    assert listed == refused, (missing, listed, refused)
