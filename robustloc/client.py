@@ -32,7 +32,6 @@ from robustloc.bridges.zenoh_session import (
     settings_from_args,
 )
 from robustloc.errors import ConfigError, RobustlocError, TransportError
-from robustloc.service.api import health_text
 
 MISSION_COMMANDS = ("start", "pause", "resume", "stop", "status")
 RETRY = 0.05   # s between gets while the session is still meeting the service
@@ -40,8 +39,7 @@ WATCH_POLL = 0.1   # s between checks of a watch's silence
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("client", help="talk to a running service over Zenoh: status, estimate, watch, config, "
-                                      "mission")
+    p = sub.add_parser("client")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="Zenoh key prefix (default robustloc)")
     p.add_argument("--timeout", type=float, default=10.0, help="s to wait for the service's reply (default 10)")
     add_zenoh_arguments(p)
@@ -144,6 +142,8 @@ def run(args: argparse.Namespace) -> int:
                                               min(args.timeout, 5.0), where))
                 except TransportError:
                     raise none from None
+                # the service's API module loads the estimator (GTSAM): only here, not at every client's start
+                from robustloc.service.api import health_text
                 raise TransportError(f"the service is running but has published no estimate on "
                                      f"{keys.estimate(prefix)} yet ({health_text(health)[1]})") from None
         elif cmd == "config":
