@@ -360,7 +360,8 @@ class MavlinkLink:
 
     def add_frame_tap(self, fn: Callable[[bytes], None]) -> None:
         """Call ``fn(frame)`` with every raw frame this link sends and every good frame it
-        receives, as on the wire (a tlog recorder); on the sending or receiving thread."""
+        receives, as on the wire (a tlog recorder); on the sending or receiving thread, so
+        ``fn`` must not block (TlogWriter.write only queues)."""
         self._taps.append(fn)
 
     def remove_callback(self, fn: MessageCallback) -> None:

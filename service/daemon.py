@@ -48,7 +48,7 @@ import zenoh.ext
 from robustloc.bridges import autopilot, keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
-from robustloc.bridges.tlog import TlogWriter
+from robustloc.bridges.tlog import CLOSE_TIMEOUT, TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
 from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, TransportError
 from robustloc.service.api import health_now, read_only_refusal
@@ -177,7 +177,7 @@ class Service:
         self.config = config
         self.restore_progress = restore_progress
         self.tlog_dir = None if tlog_dir is None else Path(tlog_dir)
-        self._tlogs: list[TlogWriter] = []
+        self._tlogs: dict[int, TlogWriter] = {}   # vehicle -> its tlog
         self._own_session = session is None
         # everything that can refuse the start is checked before anything is written: the key
         # files (mode, size), the scenario, the Zenoh settings, the journal's path and its lock
@@ -279,8 +279,8 @@ class Service:
                 # another ground station's commands on the same key: the operator takes over
                 link.add_peer_callback(lambda msg, v=v: self._on_station(v, msg))
                 if self.tlog_dir is not None:
-                    self._tlogs.append(self._open_tlog(v))
-                    link.add_frame_tap(self._tlogs[-1].write)
+                    self._tlogs[v] = self._open_tlog(v)   # its own thread writes the file
+                    link.add_frame_tap(self._tlogs[v].write)
             for topic in PUBLISHED:
                 self._declare_published(topic)
             self.core = ServiceCore(self.config, self.journal, _ZenohOutputs(self),
@@ -360,9 +360,10 @@ class Service:
         for link in self.links.values():
             link.close()
         self.links = {}
-        for tlog in self._tlogs:
-            tlog.close()
-        self._tlogs = []
+        deadline = time.monotonic() + CLOSE_TIMEOUT   # all the tlogs together, however many stall
+        for tlog in self._tlogs.values():
+            tlog.close(max(0.0, deadline - time.monotonic()))
+        self._tlogs = {}
         for pub in self.publishers.values():
             try:
                 pub.undeclare()
@@ -895,12 +896,18 @@ class Service:
         query.drop()   # finalise now: the querier's get() returns at once, not when the object is freed
 
     def _link_counters(self) -> dict[str, int]:
-        """Bad frames the MAVLink links dropped (bad CRC, garbage, ...), for diagnostics."""
+        """Bad frames the MAVLink links dropped (bad CRC, garbage, ...), frames a stalled
+        tlog could not keep, for diagnostics."""
         out = {}
         for v, link in list(self.links.items()):
             for name, n in link.stats.items():
                 if n and name not in ("received", "sent", "sent_raw"):
                     out[f"link.{v}.{name}"] = n
+        for v, tlog in list(self._tlogs.items()):   # frames the tlog's disk could not keep up with
+            if tlog.dropped:
+                out[f"tlog.{v}.dropped"] = tlog.dropped
+            if tlog.failed:
+                out[f"tlog.{v}.failed"] = tlog.failed
         if self.dropped:
             out["queue.dropped"] = self.dropped
         if self.pushed_back:
