@@ -156,3 +156,16 @@ def test_service_heartbeats_and_receives_while_its_tlog_is_stalled(tmp_path):
     assert texts == sorted(set(texts)) and 0 < len(texts) < len(frames)
     assert len(frames) - len(texts) <= tlog.dropped, "every frame not in the tlog is counted"
     assert tlog.frames == len(stamps)
+
+
+def test_a_write_the_file_refuses_is_counted_and_the_writer_goes_on(tmp_path):
+    mav = new_mavlink(245, 191, DIALECT)
+    frame = bytes(mav.heartbeat_encode(18, 8, 0, 0, 4).pack(mav))
+    tlog = TlogWriter("/dev/full")   # every write: ENOSPC, as a full disk
+    for _ in range(10):
+        tlog.write(frame)
+    assert tlog.flush(10)
+    assert tlog.failed >= 1 and tlog.dropped == 10 and tlog.frames == 0
+    tlog.write(frame)   # the thread is still there: the next frame is tried anew
+    assert tlog.flush(10) and tlog.dropped == 11
+    tlog.close()
