@@ -84,24 +84,32 @@ def _commands(svc: Service) -> tuple[int, int, int, int]:
 @pytest.mark.parametrize("operator", ["mode HOLD", "disarm", "mode MANUAL"])
 def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, operator):
     pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=8)
+    taken: list = []   # the bearings the rover took, as it took them
+    sitl.add_bearing_sink(taken.append)
     try:
         with Service(config, session=pair.a) as svc, sitl:
+            vs = svc.core.vehicles[1]
             assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
-            assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30), "the mission did not start"
+            assert wait_until(lambda: vs.steps >= 3, 30), "the mission did not start"
             _say(proc, operator)
-            assert wait_until(lambda: svc.core.vehicles[1].control == "paused-by-operator", 10), \
-                "\n".join(out.lines[-20:])
+            assert wait_until(lambda: vs.control == "paused-by-operator", 10), "\n".join(out.lines[-20:])
             rover = sitl.state()
             want_mode = {"mode HOLD": HOLD, "mode MANUAL": MANUAL, "disarm": rover.mode}[operator]
             assert rover.mode == want_mode and rover.armed == (operator != "disarm")
-            sent, steps = _commands(svc), svc.core.vehicles[1].steps
+            # a bearing taken before the takeover was seen may still be on its way (Zenoh, the
+            # service's worker) and, the step's own, completes it: the steps are read once the
+            # service used every bearing taken by then; any step after that is the operator's
+            before = len(taken)
+            assert wait_until(lambda: vs.bearings_used >= before and vs.phase != "completing", 10), \
+                (vs.bearings_used, before, vs.phase)
+            sent, steps = _commands(svc), vs.steps
             t0 = time.monotonic()
             while time.monotonic() - t0 < HOLD_FOR:   # the operator's choice stands, nothing from the service
                 rover = sitl.state()
                 assert rover.mode == want_mode and rover.armed == (operator != "disarm"), rover
                 assert _commands(svc) == sent
                 time.sleep(0.05)
-            assert svc.core.vehicles[1].steps == steps
+            assert vs.steps == steps, (vs.steps, steps, len(taken), before)
             mission = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "status"})
             assert mission["mission"]["paused_by_operator"] == {"1": svc.core.vehicles[1].control_reason}
             health = query_json(pair.b, keys.service_queryable("robustloc", "health"))
