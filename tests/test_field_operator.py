@@ -3,7 +3,8 @@
 output for MAVProxy), ``robustloc serve`` processes on a SQLite journal, MAVProxy as the ground
 station, ``robustloc client`` for the resume.
 
-- A ground station's takeover (MAVProxy's ``mode HOLD`` and "fly to here") and the hand-back are each one
+- A ground station's takeover (MAVProxy's ``mode HOLD`` and "fly to here", a second station's
+  HOLD on the vehicle's Zenoh command key) and the hand-back are each one
   line on serve's stderr at the default level, naming the mode and command by name and how to
   hand the vehicle back; a restart on the journal says the vehicle is still its operator's; a
   stalled link's periodic line says the vehicle is lost.
@@ -28,6 +29,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from conftest import free_port, query_json, wait_service_reachable, wait_until, zenoh_config
 from robustloc.bridges import autopilot, keys
 from robustloc.bridges.autopilot import HOLD
+from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import key_from_passphrase, write_key_file
 from test_sim_mavproxy import MAVPROXY, Lines
 
@@ -129,7 +131,8 @@ def test_a_takeover_and_its_hand_back_are_each_one_line_on_serves_stderr(tmp_pat
         assert err.wait_for("vehicle 1 paused by its operator (last seen in HOLD (4), armed)", 20), err.lines
         line = next(x for x in err.lines if "paused by its operator" in x)
         assert "WARNING" in line and "robustloc client mission resume --vehicle 1" in line, line
-        assert _vehicle(s)["control"] == "paused-by-operator"
+        # the state query answers from the worker's last snapshot, made after the line is said
+        assert wait_until(lambda: _vehicle(s).get("control") == "paused-by-operator", 10), _vehicle(s)
 
         def hand_back() -> None:
             resume = subprocess.run(ROBUSTLOC + ["client", "--zenoh-connect", f"tcp/127.0.0.1:{port}", "mission",
@@ -140,12 +143,27 @@ def test_a_takeover_and_its_hand_back_are_each_one_line_on_serves_stderr(tmp_pat
             assert wait_until(lambda: _vehicle(s).get("link") == "ready", 30), _vehicle(s)
 
         hand_back()
+        # a second ground station joins on the vehicle's Zenoh command key and sets HOLD: the
+        # service pauses the vehicle on the command itself or, when the vehicle's heartbeat in
+        # HOLD reaches it first (the station's frame and the vehicle's answer come to the
+        # service on different Zenoh connections, in no set order), on that; one line either way
+        lines = len(err.lines)
+        with MavlinkLink(s, 1, side="gcs", source_system=255, source_component=190) as station:
+            assert station.wait_for_peer(20)
+            station.send(station.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                                         M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD, 0, 0, 0, 0, 0))
+            assert err.wait_for("vehicle 1 paused by its operator (last seen in HOLD (4), armed)", 20), err.lines
+            assert wait_until(lambda: _vehicle(s).get("control") == "paused-by-operator", 10), _vehicle(s)
+        said = [x for x in err.lines[lines:] if "paused by its operator" in x]
+        assert len(said) == 1 and ("system 255 sent it COMMAND_LONG MAV_CMD_DO_SET_MODE (176)" in said[0]
+                                   or "left GUIDED/armed (mode 4, armed True)" in said[0]), said
+        hand_back()
 
         # a "fly to here" 60 m away: acked to MAVProxy, on the link the service hears
         gcs_says(f"guided {HOME[0] + 0.0004:.7f} {HOME[1] + 0.0005:.7f} 0")
         assert err.wait_for("system 255 commanded it (MAV_CMD_DO_REPOSITION (192), accepted)", 20), err.lines
         # one line for each takeover: the heartbeat's "left GUIDED/armed" is said by the first alone
-        assert sum("paused by its operator" in x for x in err.lines) == 2, err.lines
+        assert sum("paused by its operator" in x for x in err.lines) == 3, err.lines
         assert not any("vehicle 1 left GUIDED/armed" in x for x in err.lines), err.lines
 
         procs.end(serve)
