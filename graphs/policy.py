@@ -256,7 +256,7 @@ class Decision:
     (nan for baselines and fallbacks), the criterion actually used ("" for baselines), and
     how it was chosen: "plan", "warmup" (the guard's warm-up criterion), "fallback-heading",
     "fallback-perpendicular", "fallback-identification", "fallback-approach" (the adaptive
-    family before it can plan) or "baseline".
+    family before it can plan), "baseline" or "planner-error" (:func:`planner_error_decision`).
 
     ``candidates`` / ``candidate_scores``: when the planner chose, its grid (rad, world)
     and each heading's score under ``used`` before the guard (nan or inf where undefined):
@@ -414,6 +414,17 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     if mode == "plan" and res.criterion.key != crit.key:
         mode = "warmup"
     return Decision(float(res.heading), float(res.score), res.criterion.key, mode, res.headings, res.scores)
+
+
+def planner_error_decision(know: Knowledge) -> Decision:
+    """The decision when the planner raised an error nobody expected (a numeric failure, a
+    bug): the documented fallback of step 3, perpendicular (clockwise) to the vehicle's
+    latest bearing, ``m_K - pi/2``, or its current heading (step 2) when it has no bearing of
+    its own; mode ``planner-error``, no criterion, no score. The service and the comparison
+    both use it (docs/policy.md, docs/reliability.md)."""
+    if know.own_azimuth is None:
+        return Decision(wrap_angle(know.heading), math.nan, "", "planner-error")
+    return Decision(float(wrap_angle(know.own_azimuth - math.pi / 2)), math.nan, "", "planner-error")
 
 
 def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, step: float, motion: MotionNoise,

@@ -402,7 +402,9 @@ class ServiceApi:
             for v, vs in self.vehicles.items()
             if vs.gap_wall is not None and now - vs.gap_wall <= MISSED_WINDOW] + [
             f"vehicle {v}: no bearings: held after {self.config.max_moves_without_bearing} moves without one"
-            + self._refused_since(v) for v in blind] + (
+            + self._refused_since(v) for v in blind] + [
+            f"vehicle {v}: its latest plan failed ({why}): the fallback heading was sent"
+            for v, why in sorted(self.plan_failed.items())] + (
             ["behind on its input (queue full, inputs held upstream)"] if behind else [])
         status = "degraded" if reasons else "ok"
         return {"status": status, "reasons": reasons, "worker_alive": worker_alive, "mission": self.mission,

@@ -32,7 +32,7 @@ from robustloc.bridges.messages import Diagnostics, Estimate, MessageError, Plan
 from robustloc.bridges.signing import PayloadKeys
 from robustloc.errors import InputError, RobustlocError
 from robustloc.graphs.estimator import EstimateSnapshot, gate_restarts_counted, make_estimator
-from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
+from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule, planner_error_decision
 from robustloc.scenario_files import arrival_tolerance
 from robustloc.service.api import ServiceApi
 from robustloc.service.config import ServiceConfig
@@ -54,6 +54,10 @@ DIAGNOSTICS_INTERVAL = 0.1
 #: once, the next, with how many came meanwhile, once this has passed (``estimator.restarts``
 #: counts every one)
 GATE_WARNING_INTERVAL = 60.0
+#: s between two logged tracebacks of a plan that raised an error nobody expected (a numeric
+#: failure in the planner, a bug): the first at once, the next, with how many failed
+#: meanwhile, once this has passed (``plan.failed`` counts every one)
+PLAN_FAILED_LOG_INTERVAL = 60.0
 #: the reason of an idle mission that autostart will start when a vehicle is heard
 AUTOSTART_WAITING = "autostart: waiting for a vehicle's heartbeat"
 
@@ -146,6 +150,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.input_behind = False   # read at each tick: no new command to any vehicle while True
         self.closing = False        # shutting down: a held round is journaled, nothing planned
         self.bearing_keys = PayloadKeys(config.bearing_key, config.vehicles) if config.bearing_key else None
+        #: vehicle -> why its latest plan failed (the planner raised; the fallback heading was
+        #: sent), until a plan of it works again: health's reason (:meth:`decision`)
+        self.plan_failed: dict[int, str] = {}
+        self._plan_failed_logged, self._plan_failed_unlogged = -math.inf, 0
         with gate_restarts_counted():   # the journal's own, warned of when they were made
             self._restore()
         #: the estimator's gate restarts already warned of (or replayed), and when the last warning was
@@ -415,7 +423,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         what :meth:`_plan_message` makes the Plan of. A step's flush sends the target
         before it builds the Plan, which only its journal row and its publication need."""
         t0, cpu0 = time.perf_counter(), time.thread_time()
-        dec, criterion = self.decision(vs)
+        dec, criterion = self.decision(vs, survive=True)
         heading, score = dec.heading, dec.score
         self.timings["plan_ms"] = 1e3 * (time.perf_counter() - t0)
         # CPU time of this thread: what the plan costs, whatever else the machine runs
@@ -480,9 +488,15 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         return dec.heading, label, dec.score
 
     def decision(self, vs: VehicleState, config: ServiceConfig | None = None,
-                 rng: np.random.Generator | None = None) -> tuple[Decision, str]:
+                 rng: np.random.Generator | None = None, survive: bool = False) -> tuple[Decision, str]:
         """:meth:`plan`'s decision (graphs.policy.Decision, with the planner's scored grid)
-        and its label (the criterion used or the fallback's mode)."""
+        and its label (the criterion used or the fallback's mode). ``survive`` (the mission's
+        own plans, :meth:`_choose`): an error of the planner's not the project's own (numpy's
+        LinAlgError, a bug) gives the documented fallback heading instead
+        (graphs.policy.planner_error_decision, label ``planner-error``), counted
+        (``plan.failed``), logged with its traceback (at most once per
+        PLAN_FAILED_LOG_INTERVAL) and a health reason until a plan of the vehicle works again.
+        A trial plan (a config change's) lets it through, to be refused."""
         c = config or self.config
         rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
         # other vehicles' pending moves: their targets, measured there as predicted
@@ -494,9 +508,38 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                                         model_sigma=sc.model_sigma, pending=pending,
                                         steps_left=max(c.max_steps - vs.steps, 1) if c.max_steps else None,
                                         moved=self._moved_since_pose(vs))
-        dec = next_heading(know, rule, self._rule_rng if rng is None else rng)
+        try:
+            dec = next_heading(know, rule, self._rule_rng if rng is None else rng)
+        except RobustlocError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a long-running service outlives one plan's failure
+            if not survive:
+                raise
+            dec = self._plan_failure(vs, exc, know)
+        else:
+            if survive:
+                self.plan_failed.pop(vs.vehicle, None)
         label = dec.used if dec.mode in ("plan", "warmup", "fallback-identification") else dec.mode
         return dec, label or rule.name
+
+    def _plan_failure(self, vs: VehicleState, exc: Exception, know) -> Decision:
+        """The fallback of a plan of ``vs`` that raised ``exc`` (:meth:`decision`): counted,
+        a health reason, its traceback logged at once or once PLAN_FAILED_LOG_INTERVAL has
+        passed since the last (with how many failed meanwhile)."""
+        first = (str(exc).strip().splitlines() or [""])[0]
+        reason = f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+        self.counters["plan.failed"] += 1
+        self.plan_failed[vs.vehicle] = reason
+        now = self.clock()
+        if now - self._plan_failed_logged >= PLAN_FAILED_LOG_INTERVAL:
+            more = (f" ({self._plan_failed_unlogged} more failed since the last such message)"
+                    if self._plan_failed_unlogged else "")
+            log.error("vehicle %d: the plan failed (%s): the fallback heading is sent%s", vs.vehicle, reason, more,
+                      exc_info=exc)
+            self._plan_failed_logged, self._plan_failed_unlogged = now, 0
+        else:
+            self._plan_failed_unlogged += 1
+        return planner_error_decision(know)
 
     def _moved_since_pose(self, vs: VehicleState) -> tuple[float, float] | None:
         """How far ``vs`` drove, by its telemetry, since the estimator's latest pose of it

@@ -176,9 +176,26 @@ def run_specs(specs: list[RunSpec], jobs: int = 1, progress: bool = False) -> li
                     bar.update(1)
     finally:
         bar.close()
-    for line in gate_restart_lines(results):
+    for line in gate_restart_lines(results) + exception_lines(results):
         log.warning("%s", line)
     return results
+
+
+def exception_lines(results: list[RunResult]) -> list[str]:
+    """One line per (scenario, strategy) some of whose runs' estimator or planner raised an
+    error (:attr:`RunResult.crash`): how many runs, and the first of them. Such a run is
+    kept, counted and marked divergent (summary.json ``estimator_exceptions``), the other
+    runs go on; this line keeps a real bug visible on stderr."""
+    runs: dict[tuple[str, str], list[RunResult]] = {}
+    for res in results:
+        runs.setdefault((res.spec.scenario.name, res.spec.strategy), []).append(res)
+    out = []
+    for (scenario, strategy), rs in runs.items():
+        crashed = [r for r in rs if r.crash]
+        if crashed:
+            out.append(f"{scenario}, {strategy}: {len(crashed)} of {len(rs)} runs raised and drove on blind, "
+                       f"e.g. run {crashed[0].spec.run}, {crashed[0].crash}")
+    return out
 
 
 def gate_restart_lines(results: list[RunResult]) -> list[str]:
@@ -611,7 +628,7 @@ def _run(args) -> int:
 
 
 __all__ = ["GRID_FLAGS", "OUTPUT_FILES", "CompareConfig", "CompareResult", "check_output_dir", "clear_previous_outputs",
-           "compare", "compare_config", "compare_seeds", "csv_text", "gate_restart_lines", "grid_overrides",
+           "compare", "compare_config", "compare_seeds", "csv_text", "exception_lines", "gate_restart_lines", "grid_overrides",
            "make_output_dir",
            "stale_outputs",
            "previous_outputs", "project_log_level", "register", "run", "run_all", "run_specs"]

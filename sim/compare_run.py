@@ -47,8 +47,8 @@ import numpy as np
 from robustloc.errors import RobustlocError
 from robustloc.graphs.batch import marginal_at
 from robustloc.graphs.estimator import EstimatorConfig, gate_restarts_counted, make_estimator
-from robustloc.graphs.models import azimuth_gradient, wrap_angle
-from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule
+from robustloc.graphs.models import azimuth_gradient
+from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule, planner_error_decision
 from robustloc.graphs.records import model_floors
 from robustloc.sim.oracle import info_bound, information_det, is_oracle, oracle_heading, oracle_horizon
 from robustloc.sim.scenarios import Scenario
@@ -98,8 +98,10 @@ class RunResult:
     seconds: float
     failures: int
     cpu_seconds: float = 0.0
-    crash: str = ""            # "step k: Type: message" when the estimator raised; the run then
-                               # drives on blind (no estimate) so every run has ``steps`` rows
+    crash: str = ""            # "step k: Type: message" when the estimator raised, "step k, vehicle v:
+                               # planner Type: message" when the planner raised an error not the
+                               # project's own; the run then drives on blind (no new estimate) so
+                               # every run has ``steps`` rows, and counts as an exception
     planner_errors: int = 0    # plans that raised; the fallback heading was used instead
     paths: tuple = ()          # one row per (step, vehicle), in PATH_COLUMNS order
     #: m, the CRLB with uncertain positions after the last step: the source marginal of the
@@ -246,17 +248,24 @@ def true_noise_bound(scn: Scenario, est, source, poses: dict) -> float:
     return math.sqrt(tr) if math.isfinite(tr) and tr > 0 else math.nan
 
 
-def _decide(est, snap, vehicle: int, rule, spec: RunSpec, k: int, pending, rng, reference_range: float) -> tuple[Decision, int]:
-    """The service's decision for ``vehicle`` at round ``k`` (graphs.policy), and 1 when the
-    planner raised (the fallback heading, perpendicular to its latest bearing, is used)."""
+def _decide(est, snap, vehicle: int, rule, spec: RunSpec, k: int, pending, rng,
+            reference_range: float) -> tuple[Decision, int, str]:
+    """The service's decision for ``vehicle`` at round ``k`` (graphs.policy), 1 when the
+    planner refused with one of the project's errors (the fallback heading, perpendicular to
+    its latest bearing, is used: graphs.policy.planner_error_decision, as the service), and
+    the one-line reason of any other error it raised (a numeric failure, a bug: the same
+    fallback, and the run records it as its crash, :func:`_simulate_run`), else ""."""
     scn = spec.scenario
     know = knowledge_from_estimator(est, snap, vehicle, rule, step=scn.step, motion=scn.motion_noise,
                                     bearing_std=scn.bearing_std, model_sigma=scn.model_sigma, pending=pending,
                                     reference_range=reference_range, steps_left=spec.steps - k + 1)
     try:
-        return next_heading(know, rule, rng), 0
+        return next_heading(know, rule, rng), 0, ""
     except RobustlocError:
-        return Decision(float(wrap_angle(know.own_azimuth - math.pi / 2)), math.nan, "", "planner-error"), 1
+        return planner_error_decision(know), 1, ""
+    except Exception as exc:  # noqa: BLE001 - one run's bug must not lose the comparison's other runs
+        first = (str(exc).strip().splitlines() or [""])[0]
+        return planner_error_decision(know), 1, f"step {k}, vehicle {vehicle}: planner {type(exc).__name__}: {first}"
 
 
 def simulate_run(spec: RunSpec) -> RunResult:
@@ -314,11 +323,12 @@ def _simulate_run(spec: RunSpec) -> RunResult:
                                      horizon=oracle_horizon(spec.strategy, spec.steps - k + 1),
                                      candidates=spec.candidates)
             elif not crash:
-                dec, failed = _decide(est, snap, i + 1, rule, spec, k, pending if spec.share_targets else (),
-                                      streams[i][2], initial_range[i])
+                dec, failed, crash = _decide(est, snap, i + 1, rule, spec, k, pending if spec.share_targets else (),
+                                             streams[i][2], initial_range[i])
                 planner_errors += failed
             else:
-                dec = Decision(alpha[i], math.nan, "", "estimator-crash")
+                # after an exception the run drives on blind (as it did; its crash says which)
+                dec = Decision(alpha[i], math.nan, "", "planner-crash" if ": planner " in crash else "estimator-crash")
             alpha[i] = dec.heading
             decisions.append(dec)
             moves.append(step * np.array([math.cos(alpha[i]), math.sin(alpha[i])]))   # the commanded step

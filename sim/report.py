@@ -735,7 +735,8 @@ def markdown(summary: dict, command: str) -> str:
                   f"docs/configuration.md): {summary['mavlink_problem']}. The comparison has no MAVLink and runs it."]
     crashed = [(s, e) for s, e in per.items() if e["estimator_exceptions"]]
     if crashed:
-        lines += ["", "**Estimator exceptions** (the run drove on blind after the exception and counts as divergent):", ""]
+        lines += ["", "**Estimator or planner exceptions** (the run drove on blind after the exception and counts as "
+                  "divergent):", ""]
         for s, e in crashed:
             lines.append(f"- {s}: {e['estimator_exceptions']} run(s), e.g. {e['estimator_exception_examples'][0]}")
     paired = [s for s in per if per[s].get("paired")]

@@ -1,0 +1,132 @@
+"""An error nobody expected from the planner (numpy's LinAlgError, a bug) neither kills the
+service's worker nor loses a comparison's other runs (docs/reliability.md, docs/policy.md)."""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from conftest import query_json, wait_until
+from test_service import Mission
+from robustloc.bridges import keys
+from robustloc.graphs.models import wrap_angle
+from robustloc.service import core as service_core
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.service.journal import Journal
+from robustloc.service.recovery import replay_events
+from robustloc.sim import compare_run
+from robustloc.graphs.policy import Knowledge, planner_error_decision
+from robustloc.sim.compare import exception_lines
+from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
+from robustloc.sim.scenarios import load_scenario
+
+
+class FailingPlanner:
+    """graphs.policy.next_heading, raising LinAlgError while ``failing`` is set."""
+
+    def __init__(self, real):
+        self.real = real
+        self.failing = threading.Event()
+        self.raised = 0
+
+    def __call__(self, know, rule, rng=None):
+        if self.failing.is_set():
+            self.raised += 1
+            raise np.linalg.LinAlgError("Singular matrix")
+        return self.real(know, rule, rng)
+
+
+def test_service_survives_a_planner_error_holds_the_fallback_and_goes_on(tmp_path, monkeypatch, caplog):
+    planner = FailingPlanner(service_core.next_heading)
+    monkeypatch.setattr(service_core, "next_heading", planner)
+    health_key = keys.service_queryable("robustloc", "health")
+    m = Mission(tmp_path, steps=12)
+    try:
+        with caplog.at_level(logging.ERROR, logger="robustloc.service.core"):
+            with Service(m.config, session=m.pair.a) as svc:
+                m.start_sims()
+                assert wait_until(lambda: svc.core.state()["mission"]["steps"][1] >= 3, 30)
+                planner.failing.set()
+                assert wait_until(lambda: svc.core.counters["plan.failed"] >= 3, 30), svc.core.counters
+                failed_health = query_json(m.pair.b, health_key)
+                planner.failing.clear()
+                assert svc.wait(timeout=60), "mission did not complete after the planner recovered"
+                final_health = query_json(m.pair.b, health_key)
+                state = svc.core.state()
+                failed = svc.core.counters["plan.failed"]
+        m.stop_sims()
+    finally:
+        m.close()
+    # the worker lived through it, said why it was degraded, and the reason went with the failure
+    assert failed_health["worker_alive"] is True
+    assert failed_health["status"] == "degraded"
+    assert any("vehicle 1: its latest plan failed (LinAlgError: Singular matrix)" in r
+               for r in failed_health["reasons"]), failed_health["reasons"]
+    assert not any("plan failed" in r for r in final_health["reasons"]), final_health["reasons"]
+    assert state["mission"]["state"] == "completed" and state["mission"]["steps"] == {1: 12}
+    assert failed == planner.raised >= 3
+    # one traceback logged for the burst (rate-limited), naming the error
+    logged = [r for r in caplog.records if "the plan failed" in r.getMessage()]
+    assert len(logged) == 1 and logged[0].exc_info is not None and "LinAlgError" in logged[0].getMessage()
+    with Journal(tmp_path / "journal.db") as j:
+        bearings = [e.payload for e in j.events(("bearing",))]
+        plans = [e.payload for e in j.events(("plan",))]
+        events = list(j.events())
+    # every plan journaled, the failed ones as the fallback: perpendicular to the latest bearing
+    assert len(plans) == 12
+    fallback = [p for p in plans if p["criterion"] == "planner-error"]
+    assert len(fallback) == failed
+    assert len(plans) - len(fallback) >= 3   # the mission planned again once the planner worked
+    # nothing accepted lost: the arming look and one bearing per step
+    assert len(bearings) == 13 and sum(1 for b in bearings if b["completes_step"]) == 12
+    _est, snaps = replay_events(events, ServiceConfig(journal=str(tmp_path / "x.db")))
+    assert np.allclose(snaps[-1].source, state["estimate"]["source"], rtol=0, atol=1e-12)
+
+
+def test_fallback_heading_is_perpendicular_to_the_latest_bearing():
+    """The unit level of the above, as the comparison's run uses it too (graphs.policy)."""
+    def know(own_azimuth):
+        z = np.zeros((0, 2))
+        return Knowledge(z, np.zeros(0), np.zeros(2), 2.0, None, None, None, own_azimuth, None, 0, 0.2)
+    dec = planner_error_decision(know(0.3))
+    assert (dec.mode, dec.used, math.isnan(dec.score)) == ("planner-error", "", True)
+    assert dec.heading == pytest.approx(float(wrap_angle(0.3 - math.pi / 2)), abs=1e-15)
+    assert planner_error_decision(know(-3.0)).heading == pytest.approx(float(wrap_angle(-3.0 - math.pi / 2)))
+    assert planner_error_decision(know(None)).heading == pytest.approx(2.0, abs=1e-15)   # no bearing: keep heading
+
+
+def test_compare_run_records_a_planner_error_as_its_crash_and_the_others_go_on(monkeypatch):
+    real = compare_run.next_heading
+    calls = {"n": 0}
+
+    def flaky(know, rule, rng=None):   # raises in run 1 only, at its 4th plan
+        calls["n"] += 1
+        if flaky.run == 1 and calls["n"] == 4:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return real(know, rule, rng)
+
+    monkeypatch.setattr(compare_run, "next_heading", flaky)
+    scn = load_scenario("paper-2016")
+    results = []
+    for run in range(3):
+        flaky.run, calls["n"] = run, 0
+        results.append(simulate_run(RunSpec(scn, "uncertainty-d", "graph", run, 0, 8)))
+    ok0, bad, ok2 = results
+    assert bad.crash == "step 4, vehicle 1: planner LinAlgError: Singular matrix"
+    assert bad.planner_errors == 1 and len(bad.rows) == 8   # every row kept
+    assert (ok0.crash, ok2.crash, ok0.planner_errors, ok2.planner_errors) == ("", "", 0, 0)
+    modes = [r[COLUMNS.index("mode")] for r in bad.rows]
+    assert "planner-error" not in modes[:3] and modes[3] == "planner-error" and set(modes[4:]) == {"planner-crash"}
+    # the other runs are exactly as without the error
+    monkeypatch.setattr(compare_run, "next_heading", real)
+    for run, res in ((0, ok0), (2, ok2)):
+        again = simulate_run(RunSpec(scn, "uncertainty-d", "graph", run, 0, 8))
+        assert again.rows == res.rows
+    lines = exception_lines(results)
+    assert lines == ["paper-2016, uncertainty-d: 1 of 3 runs raised and drove on blind, e.g. run 1, "
+                     "step 4, vehicle 1: planner LinAlgError: Singular matrix"]
