@@ -18,15 +18,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sqlite3
 import time
 
 import numpy as np
 import pytest
 from conftest import wait_until
 from test_backlog import open_pair
-from test_policy import Outputs, _mav, _wire
-from test_restart_gap import SOURCE, _bearing, _config, _position, _rover_x
+from test_policy import Outputs
+from test_restart_gap import SOURCE, _config, _live, _position, _rover_x
 
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
@@ -63,24 +62,15 @@ def _least(snap, t: float) -> float:
 
 
 def _killed(tmp_path, bearing_times) -> tuple[ServiceConfig, object]:
-    """The live service in process (a real SQLite journal), positions 1.0 s to 5.0 s and the
-    goniometer's bearings ``bearing_times(t)``; what is durable is copied as a kill leaves it."""
-    mav, seq = _mav(1), 0
-    with Journal(str(tmp_path / "live.db")) as journal:
-        core = ServiceCore(_config(journal.path), journal, Outputs(), clock=lambda: 10.0)
-        core.handle_mavlink(1, _wire(mav, mav.attitude_encode(1000, 0, 0, 0.0, 0, 0, 0)), 10.0)
-        for k in range(17):
-            t = 1.0 + 0.25 * k
-            _position(core, mav, t)
-            for bt in bearing_times(t):
-                seq += 1
-                _bearing(core, bt, seq)
-            core.flush(10.0)
-        assert [float(t) for t in core.vehicles[1].pose_times.array][-2:] == [4.0, 5.0]
-        with sqlite3.connect(f"file:{journal.path}?mode=ro", uri=True) as a, \
-                sqlite3.connect(tmp_path / "killed.db") as b:
-            a.backup(b)
-    return dataclasses.replace(_config(tmp_path / "killed.db"), max_acceleration=A), mav
+    """The live service of tests/test_restart_gap.py (a real SQLite journal), positions 1.0 s
+    to 5.0 s and the goniometer's bearings ``bearing_times(t)``, copied as a kill leaves it;
+    its config at max_acceleration A."""
+    config, mav, _seq = _live(tmp_path, 17, bearing_times, last_update=_ends_at_five)
+    return dataclasses.replace(config, max_acceleration=A), mav
+
+
+def _ends_at_five(core, _journal) -> None:
+    assert [float(t) for t in core.vehicles[1].pose_times.array][-2:] == [4.0, 5.0]
 
 
 def test_a_late_bearing_after_a_restart_is_judged_between_the_journals_poses(tmp_path):
