@@ -21,13 +21,14 @@ from conftest import (free_port, journal_mission_state, open_zenoh_pair, pipe_so
                       zenoh_config)
 from robustloc.bridges import keys
 from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL, RTL
+from robustloc.bridges.messages import Plan
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 from robustloc.sim.telemetry import latlon
-from test_restart_operator import rule_headings_from_where_it_is
+from test_restart_operator import rule_decisions_from_where_it_is
 from test_sim_mavproxy import MAVPROXY, Lines
 
 PAPER = PRESETS["paper-2016"]
@@ -137,16 +138,20 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
     metres behind where it is."""
     pair, config, sitl, proc, out = _beside_mavproxy(tmp_path, seed=8, scenario="field-100m",
                                                      params=(("WP_SPEED", 1.0),))   # 2 s a step
-    resumed, seen = threading.Event(), []
+    resumed, seen, facts = threading.Event(), [], {}
 
     def first_plan_after_the_resume(topic: str, payload: bytes) -> None:
         # on the worker, right after the plan was made: the state the decision was made on
         if topic != "plan" or not resumed.is_set() or seen:
             return
         try:
-            seen.append((vs.heading, vs.target, vs.telemetry[-1], rule_headings_from_where_it_is(svc.core, vs)))
+            seen.append((Plan.from_bytes(payload), vs.telemetry[-1], rule_decisions_from_where_it_is(svc.core, vs)))
         except Exception as exc:  # noqa: BLE001 - said by the test's assertion
             seen.append(exc)
+        track = svc.core.est.tracks[1]   # what the assertions' messages say
+        facts.update(steps=vs.steps, phase=vs.phase, samples=list(vs.telemetry)[-3:], track_last=track.last,
+                     pose_belief=vs.pose_belief(track.last), moved=svc.core._moved_since_pose(vs),
+                     rover=tuple(sitl.state().believed[:2]), rover_time=sitl.rover.time_ms / 1e3)
 
     try:
         with Service(config, session=pair.a) as svc, sitl:
@@ -185,17 +190,22 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
             resumed.set()
             reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
             assert reply["ok"], reply
-            assert wait_until(lambda: svc.core.counters["command.target"] > sent and seen, 30), (vs.link, vs.phase)
+            assert wait_until(lambda: svc.core.counters["command.target"] > sent and seen, 30), \
+                (vs.link, vs.phase, vs.mode, vs.armed, sitl.state(), _commands(svc), out.lines[-10:])
             assert svc.core.counters["command.target_resent"] == resent
             assert not isinstance(seen[0], Exception), seen[0]
-            heading, target, (_t, tx, ty), (from_there, from_pose) = seen[0]
-            assert math.dist(target, where) == pytest.approx(PRESETS["field-100m"].step, abs=0.05), \
-                (target, where, old)
+            plan, (_t, tx, ty), (from_there, from_pose) = seen[0]
+            said = repr(dict(facts, plan=(plan.step, plan.heading, plan.score, plan.criterion, plan.target, plan.time),
+                             from_there=(from_there.heading, from_there.score), taken_at=(x, y), where=where,
+                             from_pose=(from_pose.heading, from_pose.score), there=there, old=old))
+            target = plan.target[:2]
+            assert math.dist(target, where) == pytest.approx(PRESETS["field-100m"].step, abs=0.05), said
             # in the plan's direction from where the rover is, the one its rule scores best from there
-            assert math.atan2(target[1] - ty, target[0] - tx) == pytest.approx(heading, abs=1e-6)
-            assert heading == pytest.approx(from_there, abs=1e-9), (heading, from_there, from_pose)
+            assert math.atan2(target[1] - ty, target[0] - tx) == pytest.approx(plan.heading, abs=1e-6), said
+            assert (plan.heading, plan.score) == pytest.approx((from_there.heading, from_there.score), abs=1e-9), said
             if stop == "held":   # scored from the estimator's latest pose, 6 m and more behind, it is another
-                assert abs(math.remainder(from_there - from_pose, math.tau)) > 1e-6, (from_there, from_pose)
+                # score (its heading, a point of the refinement's lattice, may be the same one)
+                assert from_pose.score != pytest.approx(from_there.score, rel=1e-6, abs=1e-9), said
             assert wait_until(lambda: vs.steps >= steps + 2, 60), (vs.steps, steps)   # and the mission goes on
     finally:
         _close(proc, pair)

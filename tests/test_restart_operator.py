@@ -55,6 +55,14 @@ def rule_headings_from_where_it_is(core, vs) -> tuple[float, float]:
     """The heading (rad) the service's decision rule gives ``vs`` now scored from where its
     newest telemetry sample puts it (the estimator's latest pose of it plus the drive its
     odometry shows since that pose), and the one scored from that pose itself."""
+    from_there, from_pose = rule_decisions_from_where_it_is(core, vs)
+    return from_there.heading, from_pose.heading
+
+
+def rule_decisions_from_where_it_is(core, vs):
+    """:func:`rule_headings_from_where_it_is`'s two decisions (graphs.policy.Decision: the
+    heading and its score): the headings are the refinement's lattice points, so from two
+    places metres apart they can be the same to the bit; the scores tell the places apart."""
     c, sc = core.config, core.mission_model
     rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
     # the belief of the estimator's latest pose of it (a bearing staged for the coming update
@@ -68,8 +76,7 @@ def rule_headings_from_where_it_is(core, vs) -> tuple[float, float]:
                                     model_sigma=sc.model_sigma, pending=pending,
                                     steps_left=max(c.max_steps - vs.steps, 1) if c.max_steps else None)
     here = know.current + np.array(vs.telemetry[-1][1:]) - np.array(at)
-    return (next_heading(dataclasses.replace(know, current=here), rule).heading,
-            next_heading(know, rule).heading)
+    return next_heading(dataclasses.replace(know, current=here), rule), next_heading(know, rule)
 
 
 def _modes_sent(rig: Rovers, v: int) -> list[tuple[int, float]]:
