@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from conftest import wait_until
 from robustloc.sim.ardupilot import AUTO, GUIDED, HOLD
 from robustloc.service.daemon import Service
+from robustloc.service.journal import Journal
 from robustloc.sim import mission as mission_module
 from robustloc.sim.protocol import Rover
 from robustloc.sim.scenarios import PRESETS
@@ -78,7 +79,7 @@ def test_mavproxy_uploads_a_plan_lists_it_and_its_auto_takes_the_rover_from_the_
             # AUTO: the operator's; the service yields at once and sends nothing while the plan is flown
             _say(proc, "mode AUTO")
             assert wait_until(lambda: vs.control == "paused-by-operator", 10), "\n".join(out.lines[-20:])
-            sent, steps = _commands(svc), vs.steps
+            sent, steps, since = _commands(svc), vs.steps, vs.operator_since
             assert sitl.state().mode == AUTO and sitl.state().armed
 
             def at_the_end() -> bool:
@@ -90,10 +91,18 @@ def test_mavproxy_uploads_a_plan_lists_it_and_its_auto_takes_the_rover_from_the_
             while time.monotonic() - t0 < 2.0:   # it stays there, in AUTO, the service silent
                 assert sitl.state().mode == AUTO and not sitl.state().moving
                 time.sleep(0.05)
-            assert _commands(svc) == sent and vs.steps == steps and vs.control == "paused-by-operator"
+            # what the rover flew in AUTO is no step: the one step that may still be completed
+            # is the service's own, by its arrival bearing taken before the takeover (in flight
+            # or staged when AUTO was seen; the journal's bearings below)
+            assert _commands(svc) == sent and vs.steps - steps in (0, 1) and vs.control == "paused-by-operator", \
+                (vs.steps, steps)
         sitl.stop()
     finally:
         _close(proc, pair)
+    with Journal(config.journal) as j:
+        bearings = [e.payload for e in j.events(("bearing",))]
+    assert bearings and not any(b["completes_step"] for b in bearings if b["time"] > since + 1e-6), \
+        [(b["time"], b["completes_step"]) for b in bearings[-6:]]
 
 
 @pytest.mark.slow
