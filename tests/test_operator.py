@@ -95,14 +95,17 @@ def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, ope
             rover = sitl.state()
             want_mode = {"mode HOLD": HOLD, "mode MANUAL": MANUAL, "disarm": rover.mode}[operator]
             assert rover.mode == want_mode and rover.armed == (operator != "disarm")
-            sent, steps = _commands(svc), svc.core.vehicles[1].steps
+            sent, steps, since = _commands(svc), svc.core.vehicles[1].steps, svc.core.vehicles[1].operator_since
             t0 = time.monotonic()
             while time.monotonic() - t0 < HOLD_FOR:   # the operator's choice stands, nothing from the service
                 rover = sitl.state()
                 assert rover.mode == want_mode and rover.armed == (operator != "disarm"), rover
                 assert _commands(svc) == sent
                 time.sleep(0.05)
-            assert svc.core.vehicles[1].steps == steps
+            # no step of the operator's: the one that may still be completed is the service's own,
+            # by its arrival bearing taken before the takeover (the journal's bearings below)
+            assert svc.core.vehicles[1].steps - steps in (0, 1), (svc.core.vehicles[1].steps, steps)
+            steps = svc.core.vehicles[1].steps
             mission = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "status"})
             assert mission["mission"]["paused_by_operator"] == {"1": svc.core.vehicles[1].control_reason}
             health = query_json(pair.b, keys.service_queryable("robustloc", "health"))
@@ -111,6 +114,7 @@ def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, ope
             assert query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume"})["ok"]
             assert svc.core.vehicles[1].control == "paused-by-operator"
             # the explicit resume hands it back: GUIDED, armed, and the mission goes on
+            back = svc.core.vehicles[1].newest_time
             reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
             assert reply["ok"] and reply["mission"]["paused_by_operator"] == {}
             assert wait_until(lambda: svc.core.vehicles[1].steps >= steps + 3, 30)
@@ -119,6 +123,10 @@ def test_the_ground_station_wins_and_resume_hands_the_vehicle_back(tmp_path, ope
         _close(proc, pair)
     with Journal(config.journal) as j:
         events = [e.payload for e in j.events(("control",))]
+        bearings = [e.payload for e in j.events(("bearing",))]
+    # none taken while the operator had it completes a step
+    assert not any(b["completes_step"] for b in bearings if since + 1e-6 < b["time"] <= back), \
+        (since, back, [(b["time"], b["completes_step"]) for b in bearings if b["time"] > since - 2.0][:8])
     # the hand-overs; beside them the link facts a restart needs: ready, ready again after the
     # resume, and the on_complete HOLD at the service's stop
     assert [p["control"] for p in events if "link" not in p] == ["paused-by-operator", "service"]
@@ -206,7 +214,9 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
             if stop == "held":   # scored from the estimator's latest pose, 6 m and more behind, it is another
                 # score (its heading, a point of the refinement's lattice, may be the same one)
                 assert from_pose.score != pytest.approx(from_there.score, rel=1e-6, abs=1e-9), said
-            assert wait_until(lambda: vs.steps >= steps + 2, 60), (vs.steps, steps)   # and the mission goes on
+            # and the mission goes on
+            assert wait_until(lambda: vs.steps >= steps + 2, 60), \
+                (vs.steps, steps, vs.link, vs.phase, vs.target, sitl.state(), _commands(svc), out.lines[-10:])
     finally:
         _close(proc, pair)
 
