@@ -199,7 +199,7 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
             reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
             assert reply["ok"], reply
             assert wait_until(lambda: svc.core.counters["command.target"] > sent and seen, 30), \
-                (vs.link, vs.phase, vs.mode, vs.armed, sitl.state(), _commands(svc), out.lines[-10:])
+                repr((vs.link, vs.phase, vs.mode, vs.armed, sitl.state(), _commands(svc), out.lines[-10:]))
             assert svc.core.counters["command.target_resent"] == resent
             assert not isinstance(seen[0], Exception), seen[0]
             plan, (_t, tx, ty), (from_there, from_pose) = seen[0]
@@ -216,7 +216,8 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
                 assert from_pose.score != pytest.approx(from_there.score, rel=1e-6, abs=1e-9), said
             # and the mission goes on
             assert wait_until(lambda: vs.steps >= steps + 2, 60), \
-                (vs.steps, steps, vs.link, vs.phase, vs.target, sitl.state(), _commands(svc), out.lines[-10:])
+                repr((vs.steps, steps, vs.link, vs.phase, vs.control, vs.target, sitl.state(), _commands(svc),
+                      out.lines[-10:]))
     finally:
         _close(proc, pair)
 
