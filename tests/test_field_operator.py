@@ -128,8 +128,11 @@ def test_a_takeover_and_its_hand_back_are_each_one_line_on_serves_stderr(tmp_pat
         assert wait_until(lambda: query_json(s, MISSION)["mission"]["steps"].get("1", 0) >= 3, 60)
 
         gcs_says("mode HOLD")
-        assert err.wait_for("vehicle 1 paused by its operator (last seen in HOLD (4), armed)", 20), err.lines
+        # last seen in HOLD (4) when its heartbeat came first, in GUIDED when the ack to MAVProxy did
+        assert err.wait_for("vehicle 1 paused by its operator (last seen in ", 20), err.lines
         line = next(x for x in err.lines if "paused by its operator" in x)
+        assert ("(last seen in HOLD (4), armed): left GUIDED/armed (mode 4, armed True)" in line
+                or "system 255 commanded it (MAV_CMD_DO_SET_MODE (176), accepted)" in line), line
         assert "WARNING" in line and "robustloc client mission resume --vehicle 1" in line, line
         # the state query answers from the worker's last snapshot, made after the line is said
         assert wait_until(lambda: _vehicle(s).get("control") == "paused-by-operator", 10), _vehicle(s)
@@ -152,7 +155,8 @@ def test_a_takeover_and_its_hand_back_are_each_one_line_on_serves_stderr(tmp_pat
             assert station.wait_for_peer(20)
             station.send(station.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
                                                          M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD, 0, 0, 0, 0, 0))
-            assert err.wait_for("vehicle 1 paused by its operator (last seen in HOLD (4), armed)", 20), err.lines
+            # last seen in GUIDED when the command came first (the heartbeat in HOLD not heard yet)
+            assert err.wait_for("vehicle 1 paused by its operator (last seen in ", 20), err.lines
             assert wait_until(lambda: _vehicle(s).get("control") == "paused-by-operator", 10), _vehicle(s)
         said = [x for x in err.lines[lines:] if "paused by its operator" in x]
         assert len(said) == 1 and ("system 255 sent it COMMAND_LONG MAV_CMD_DO_SET_MODE (176)" in said[0]
