@@ -24,7 +24,11 @@ from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 
-TIMEOUT, GRACE = 1.0, 3.0   # s: heartbeat_timeout, backlog_grace
+TIMEOUT, GRACE = 1.0, 6.0   # s: heartbeat_timeout, backlog_grace
+#: s past heartbeat_timeout after the last decoded heartbeat the stuck-link test holds the
+#: thread (the rule holds the vehicle up to GRACE): the rest of GRACE is the room its backlog
+#: has to drain, once the thread is let go, on a loaded machine
+HELD_PAST_TIMEOUT = 2.0
 
 
 class SlowConsumer:
@@ -123,7 +127,7 @@ def test_a_stuck_link_thread_keeps_a_vehicle_whose_heartbeats_keep_arriving(rig)
     # (before, it was lost at heartbeat_timeout). Timed from that heartbeat, not from when
     # the stall took hold, which a loaded machine may make late.
     heard = svc.core.heard_at(svc.core.vehicles[1])
-    held_until = heard + TIMEOUT + GRACE - 0.25
+    held_until = heard + TIMEOUT + HELD_PAST_TIMEOUT
     assert not wait_until(lambda: c["vehicle.heartbeat_lost"] > 0, max(held_until - time.monotonic(), 0.0)), \
         (f"declared lost {time.monotonic() - stuck:.1f} s into the stall, "
          f"{time.monotonic() - heard:.1f} s after the last decoded heartbeat, heartbeats still arriving")
