@@ -70,7 +70,9 @@ def test_write_never_waits_on_a_stalled_disk_and_counts_what_it_cannot_keep(tmp_
         done.set()
     threading.Thread(target=burst, daemon=True).start()
     assert done.wait(20), "write() waited on the disk"
-    assert tlog.dropped > 0 and tlog.queued > 0
+    # the queue overflowed (the frames kept may all fit the pipe and the file's buffer, as when
+    # the burst outran the writer's thread on a loaded machine, so nothing need still be queued)
+    assert tlog.dropped > 0
     reader, data = drain(fd)
     assert tlog.flush(20)
     tlog.close()
