@@ -32,7 +32,12 @@ bearing but completes no step, and the resume gives up the step it was on and pl
 next from where the vehicle is (:meth:`VehicleState.handed_back`). The one configured exception,
 ``auto_resume_after_own_failsafe``, applies only to a failsafe's mode (FAILSAFE_MODES, still
 armed) seen when the service's link to the vehicle comes back (its heartbeat was lost, or
-the service restarted): the failsafe was then most likely the service's own link's. Across
+the service restarted), and only when the vehicle's own words say it was its GCS failsafe
+(Rover's "GCS Failsafe" or "GCS Failsafe Cleared", GCS_FAILSAFE_TEXTS) and no other ground
+station was heard driving it around the outage (:meth:`VehicleState.failsafe_evidence`): a
+station's HOLD made while the service heard nothing looks the same on the wire. Until the
+words come (at most ``heartbeat_timeout`` s of arrivals) nothing is sent; without them the
+human wins (:attr:`VehicleState.failsafe_wait`). Across
 a restart the same rule holds: what the service left each vehicle in (ready, its own
 change, a reboot) is journaled as a ``control`` event with a ``link`` field, and the first
 heartbeat after the restart is judged against it (:attr:`VehicleState.left_as`). A vehicle
@@ -152,6 +157,15 @@ OWN_TARGETS = 64
 #: the modes an autopilot's failsafe enters (ArduPilot Rover FS_ACTION: Hold, RTL, SmartRTL),
 #: armed: only these, seen just after the service's link came back, can be its own failsafe's
 FAILSAFE_MODES = frozenset((autopilot.Mode.HOLD, autopilot.Mode.RTL, autopilot.Mode.SMART_RTL))
+#: the words ArduPilot Rover says of its GCS failsafe (Rover/failsafe.cpp, STATUSTEXT): "GCS
+#: Failsafe" (WARNING) as it takes its FS_ACTION, "GCS Failsafe Cleared" (INFO) once the
+#: heartbeat of its SYSID_MYGCS comes back, before any heartbeat that is not MAV_STATE_CRITICAL.
+#: Any other text naming a failsafe ("Throttle Failsafe": its RC link's) is no failsafe of the
+#: service's link (:func:`failsafe_words`)
+GCS_FAILSAFE_TEXTS = ("GCS Failsafe", "GCS Failsafe Cleared")
+#: why a failsafe's mode after an outage is not taken back when the vehicle never said it was its GCS failsafe
+NO_FAILSAFE_WORDS = ('no word of a GCS failsafe from the vehicle ("GCS Failsafe" or "GCS Failsafe Cleared") '
+                     "within heartbeat_timeout s of that heartbeat")
 
 
 class Link(enum.StrEnum):
@@ -192,6 +206,16 @@ class Mission(enum.StrEnum):
     PAUSED = "paused"
     STOPPED = "stopped"
     COMPLETED = "completed"
+
+
+def failsafe_words(text: str) -> bool | None:
+    """What an autopilot's STATUSTEXT says of a failsafe: True, its GCS failsafe
+    (GCS_FAILSAFE_TEXTS, as Rover says them); False, another failsafe (a text that names one
+    otherwise, e.g. "Throttle Failsafe"); None, nothing of a failsafe."""
+    text = text.strip()
+    if text in GCS_FAILSAFE_TEXTS:
+        return True
+    return False if "failsafe" in text.lower() else None
 
 
 def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
@@ -344,6 +368,18 @@ class VehicleState:
     #: newest sample then: when its operator took it, if so); judged by its clock
     #: (:meth:`VehicleControl._judge_boot_like`)
     boot_like: tuple[str, float, float] | None = None
+    #: arrival (clock s) of the autopilot's last STATUSTEXT of its GCS failsafe (:func:`failsafe_words`)
+    gcs_failsafe_said: float | None = None
+    #: (text, arrival clock s) of its last STATUSTEXT that names another failsafe
+    other_failsafe_said: tuple[str, float] | None = None
+    #: (system, clock s) of the last other ground station heard driving it: a command on its
+    #: key, or the vehicle's accepted answer to one (also while its link is lost)
+    station_heard: tuple[int, float] | None = None
+    #: a failsafe's mode seen just after its link came back, with ``auto_resume_after_own_failsafe``
+    #: and no word of the vehicle's yet: (the reason it is its operator's if none comes, the
+    #: arrival clock s by which it must); nothing is sent meanwhile
+    #: (:meth:`VehicleControl._judge_failsafe_wait`)
+    failsafe_wait: tuple[str, float] | None = None
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
     #: arrivals (clock s) of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
@@ -438,6 +474,24 @@ class VehicleState:
         new bearing since the last plan is one more blind move, one after a bearing none."""
         self.blind_moves = self.blind_moves + 1 if self.bearings_used == self.bearings_at_plan else 0
         self.bearings_at_plan = self.bearings_used
+
+    def failsafe_evidence(self, margin: float) -> tuple[bool | None, str]:
+        """Whether the failsafe's mode it was found in as its link came back is its GCS failsafe
+        for the service's lost link, on what was heard since the outage began (its last
+        heartbeat before the loss; after a restart of ours, since the start): (True, ""): its
+        own words say so (GCS_FAILSAFE_TEXTS) and no other station was heard; (False, why
+        not): a ground station was heard driving it from ``margin`` s before the outage, or its
+        words name another failsafe; (None, ""): no word of it yet. Where it is not known, the
+        human wins: only True lets ``auto_resume_after_own_failsafe`` take it back."""
+        since = -math.inf if self.back_after_restart or self.lost_heard is None else self.lost_heard
+        if self.station_heard is not None and self.station_heard[1] >= since - margin:
+            return False, f"a ground station (system {self.station_heard[0]}) was heard driving it around the outage"
+        if self.other_failsafe_said is not None and self.other_failsafe_said[1] >= since:
+            return False, (f'its own words name another failsafe ("{self.other_failsafe_said[0]}"), not the GCS '
+                           "failsafe of the service's link")
+        if self.gcs_failsafe_said is not None and self.gcs_failsafe_said >= since:
+            return True, ""
+        return None, ""
 
     def handed_back(self) -> None:
         """Its operator hands it back (a resume, live or read back from the journal): the
@@ -682,6 +736,7 @@ class VehicleControl:
                 # another ground station's command, answered on a link the service hears
                 self.counters["mavlink.ack_for_other"] += 1
                 if tm.accepted and tm.command in TAKEOVER_COMMANDS:
+                    vs.station_heard = (tm.target_system, arrived)
                     self._taken_by_station(vs, f"system {tm.target_system} commanded it "
                                                f"({autopilot.command_name(tm.command)}, accepted)")
             elif tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
@@ -719,6 +774,14 @@ class VehicleControl:
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
             vs.status_text = tm.text   # e.g. ArduPilot's "PreArm: ..." while it refuses to arm
+            said = failsafe_words(tm.text)
+            if said is not None:
+                if said:
+                    vs.gcs_failsafe_said = arrived
+                else:
+                    vs.other_failsafe_said = (tm.text.strip(), arrived)
+                if vs.failsafe_wait is not None and self._judge_failsafe_wait(vs) and vs.link == Link.CONFIGURING:
+                    self._configure(vs, now)
 
     def _not_rover(self, vs: VehicleState, why: str) -> None:
         """Its autopilot's heartbeat is none of an ArduPilot Rover's (:func:`autopilot.not_rover`:
@@ -778,6 +841,7 @@ class VehicleControl:
         if what is None:
             return
         self.counters["mavlink.other_station_command"] += 1
+        vs.station_heard = (msg.get_srcSystem(), self.clock())   # also while its link is lost
         self._taken_by_station(vs, f"system {msg.get_srcSystem()} sent it {what}")
 
     def _on_mission_ack(self, vs: VehicleState, ack: MissionAck, now: float) -> None:
@@ -801,6 +865,7 @@ class VehicleControl:
         asked = vs.mission_requests.pop(ack.target_system, None)
         if asked is not None and now - asked <= self.config.heartbeat_timeout:
             return
+        vs.station_heard = (ack.target_system, now)   # a guided waypoint, or a clear: a station at it
         if self.config.target_reports and self._watching(vs) and vs.mode == GUIDED and vs.own_targets \
                 and vs.report_wall is not None and now - vs.report_wall <= self.config.heartbeat_timeout:
             vs.ack_unexplained = (ack.target_system, now)
@@ -918,13 +983,14 @@ class VehicleControl:
         before a start too: a view maps through the origin before the first plan): the
         request only asks the vehicle to send a message, it changes nothing on it. Only of
         a vehicle whose link is configuring, ready or connected and whose clock was seen to go on;
-        never of one an operator took over, nor of a rebooted one (its new origin would be
+        never of one an operator took over or that may be its operator's (:attr:`VehicleState.failsafe_wait`),
+        nor of a rebooted one (its new origin would be
         ignored, :meth:`_on_origin`). Its COMMAND_ACK is told from a ground station's by
         ``origin_asked``."""
         for vs in self.vehicles.values():
             if vs.origin is not None or vs.origin_wall is None or vs.origin_requests >= ORIGIN_REQUESTS \
                     or vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE \
+                    or vs.control != Control.SERVICE or vs.failsafe_wait is not None \
                     or not vs.clock_checked \
                     or now - vs.origin_wall < self.config.command_retry:
                 continue
@@ -939,7 +1005,8 @@ class VehicleControl:
         it sends it slower than that (RATE_SLACK): a rate a ground station on the link asked
         for is never lowered, and one a station set back later is not fought over. Of a
         vehicle whose link is configuring, ready or connected, whose clock was seen to go on,
-        and that is the service's (never of one an operator took over).
+        and that is the service's (never of one an operator took over, nor while it may be its
+        operator's: :attr:`VehicleState.failsafe_wait`).
 
         One request is in flight at a time: a COMMAND_ACK says which command it answers but
         not which message, so an answer is the in-flight request's (:meth:`_on_rate_ack`),
@@ -955,7 +1022,7 @@ class VehicleControl:
         interval = 1.0 / rate
         for vs in self.vehicles.values():
             if vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE or not vs.clock_checked \
+                    or vs.control != Control.SERVICE or vs.failsafe_wait is not None or not vs.clock_checked \
                     or now - vs.rate_wall < self.config.command_retry:
                 continue
             m = vs.rate_pending
@@ -1120,15 +1187,32 @@ class VehicleControl:
             # worker that stalled, then took what queued meanwhile, does not bring a later
             # mode change (an operator's HOLD) into the window
             back = vs.back_wall is not None and arrived - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
-            own = back and vs.armed and vs.mode in FAILSAFE_MODES
-            if not (own and self.config.auto_resume_after_own_failsafe):
+            # ... and only when the vehicle's own words say it was its GCS failsafe and no other
+            # station was heard driving it (VehicleState.failsafe_evidence): a station's HOLD made
+            # while the service heard nothing looks the same on the wire
+            auto = back and vs.armed and vs.mode in FAILSAFE_MODES and self.config.auto_resume_after_own_failsafe
+            said, why_not = vs.failsafe_evidence(self.config.heartbeat_timeout) if auto else (None, "")
+            if not (auto and said):
                 where = ("" if not back else " while the service was down" if vs.back_after_restart
                          else " while its link was lost")
                 # into GUIDED from another mode (a ground station's "guided") is no leaving of it
                 entered = vs.mode == GUIDED and before is not None and before[0] != GUIDED
                 reason = (f"{'entered GUIDED' if entered else 'left GUIDED/armed'} (mode {vs.mode}, armed "
                           f"{vs.armed}) without a command of the service" + where)
-                if not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times) and (
+                if auto and said is None and vs.failsafe_wait is None:
+                    # Rover says "GCS Failsafe Cleared" once the service's heartbeat reaches it
+                    # again (its "GCS Failsafe" went out while the link was down): nothing is
+                    # sent until it comes, or heartbeat_timeout s of arrivals pass without it
+                    vs.failsafe_wait = (reason + "; not resumed (auto_resume_after_own_failsafe): ",
+                                        arrived + self.config.heartbeat_timeout)
+                    self.counters["vehicle.failsafe_words_awaited"] += 1
+                    log.info("vehicle %d in %s, armed, as its link came back: nothing sent until it says it was its "
+                             "GCS failsafe (at most %g s)", vehicle, autopilot.mode_name(vs.mode),
+                             self.config.heartbeat_timeout)
+                elif auto:
+                    why_not = why_not or "its mode changed again before it said a word of a GCS failsafe"
+                    self._operator_takeover(vs, f"{reason}; not resumed (auto_resume_after_own_failsafe): {why_not}")
+                elif not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times) and (
                         silent or vs.back_since is not None):
                     # what an autopilot's first heartbeat after its boot looks like (disarmed, its
                     # INITIAL_MODE), after a silence or with its telemetry gone back: its clock
@@ -1323,6 +1407,8 @@ class VehicleControl:
     def _configure(self, vs: VehicleState, now: float) -> None:
         """Toward GUIDED and armed: observe, and command only a vehicle the service
         controls while the mission runs (a ground station's choice stands otherwise)."""
+        if vs.failsafe_wait is not None and not self._judge_failsafe_wait(vs):
+            return   # the vehicle's words of its failsafe may still come
         if not vs.clock_checked or self.input_behind or vs.catching_up:
             return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up (also on its frames)
         if vs.own_change is not None:
@@ -1353,6 +1439,28 @@ class VehicleControl:
         else:
             self.counters["command.arm"] += 1
             self._send_command(vs, Arm(True))
+
+    def _judge_failsafe_wait(self, vs: VehicleState) -> bool:
+        """Judge a failsafe's mode awaiting the vehicle's words (:attr:`VehicleState.failsafe_wait`)
+        on what has been heard (:meth:`VehicleState.failsafe_evidence`): its GCS failsafe said
+        in time, the service's again (configured as after any outage); a station heard, another
+        failsafe named, or an input of the vehicle taken that arrived after the wait's end with
+        no word: its operator's. True once judged (then configure it); False while it still waits."""
+        reason, due = vs.failsafe_wait
+        said, why_not = vs.failsafe_evidence(self.config.heartbeat_timeout)
+        if said and vs.gcs_failsafe_said <= due:
+            vs.failsafe_wait = None
+            self.counters["vehicle.own_failsafe_said"] += 1
+            log.info("vehicle %d said its GCS failsafe for the service's lost link: taken back "
+                     "(auto_resume_after_own_failsafe)", vs.vehicle)
+            return True
+        if said is None and vs.arrived_last <= due:
+            return False
+        vs.failsafe_wait = None
+        if said is not False:
+            self.counters["vehicle.failsafe_unsaid"] += 1
+        self._operator_takeover(vs, reason + (why_not or NO_FAILSAFE_WORDS))
+        return True
 
     def _report_gate_open(self, vs: VehicleState, now: float) -> bool:
         """No wait for the vehicle's reported destination (:attr:`VehicleState.report_gate`)
@@ -1512,10 +1620,10 @@ class VehicleControl:
         if cmd is None:
             return
         # not one whose change awaits its clock's judgement (a reboot or an operator's: neither
-        # is the service's to act on)
+        # is the service's to act on), nor its words (its failsafe's or a human's)
         held = [vs for vs in self.vehicles.values()
                 if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING)
-                and vs.boot_like is None]
+                and vs.boot_like is None and vs.failsafe_wait is None]
         why = f"on_complete {action}: {reason}"
         if held:   # one transaction for them all, before any is sent
             self.journal.append_many([("control", vs.vehicle, self._own_fact(vs, cmd, why)) for vs in held])
@@ -1613,11 +1721,12 @@ class VehicleControl:
         vehicle clock s it was taken at (:attr:`VehicleState.operator_since`; default its newest
         sample now)."""
         if vs.control == Control.OPERATOR:
-            vs.report_gate, vs.ack_unexplained = None, None   # an operator's: nothing to wait for
+            # an operator's: nothing to wait for
+            vs.report_gate, vs.ack_unexplained, vs.failsafe_wait = None, None, None
             return
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason},
                             vehicle=vs.vehicle)
-        vs.report_gate, vs.ack_unexplained = None, None
+        vs.report_gate, vs.ack_unexplained, vs.failsafe_wait = None, None, None
         vs.control, vs.control_reason = Control.OPERATOR, reason
         vs.operator_since = vs.newest_time if since is None else since
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled

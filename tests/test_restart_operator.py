@@ -170,18 +170,26 @@ def test_a_guided_the_service_asked_for_just_before_a_crash_is_taken_for_the_ope
         again.journal.close()
 
 
-@pytest.mark.parametrize("mode,armed,auto,resumed", [
-    (HOLD, True, True, True),      # its GCS failsafe, and the setting lets the service take it back
-    (HOLD, True, False, False),    # the same without the setting: its operator's
-    (MANUAL, True, True, False),   # a pilot's mode is no failsafe's, whatever the setting
-    (HOLD, False, True, False),    # nor is a disarm
+@pytest.mark.parametrize("mode,armed,auto,words,resumed", [
+    # its GCS failsafe, said as Rover says it once the service's heartbeat reaches it again,
+    # and the setting lets the service take it back
+    (HOLD, True, True, "GCS Failsafe Cleared", True),
+    (HOLD, True, False, "GCS Failsafe Cleared", False),   # the same without the setting: its operator's
+    # no word of a failsafe: a station's HOLD made while the service was down looks the same
+    (HOLD, True, True, None, False),
+    (HOLD, True, True, "Throttle Failsafe", False),       # its RC link's failsafe, not the service's link's
+    (MANUAL, True, True, "GCS Failsafe Cleared", False),  # a pilot's mode is no failsafe's, whatever the setting
+    (HOLD, False, True, "GCS Failsafe Cleared", False),   # nor is a disarm
 ])
-def test_the_vehicles_own_failsafe_across_a_restart_follows_auto_resume(tmp_path, mode, armed, auto, resumed):
+def test_the_vehicles_own_failsafe_across_a_restart_follows_auto_resume(tmp_path, mode, armed, auto, words, resumed):
     cfg = {"auto_resume_after_own_failsafe": auto}
     rig = _driven(tmp_path, **cfg)
     again = _restart(rig, tmp_path, **cfg)
     try:
         _heard(again, 1, mode, armed, seconds=1.0)
+        if words is not None:
+            again.msg(1, again.mav[1].statustext_encode(mavlink2.MAV_SEVERITY_INFO, words.encode()))
+        _heard(again, 1, mode, armed, seconds=again.config.heartbeat_timeout + 1.0)
         vs = again.core.vehicles[1]
         assert (vs.control == "service") == resumed, vs.control_reason
         assert set(_modes_sent(again, 1)) == ({SET_GUIDED} if resumed else set())
@@ -247,7 +255,11 @@ def test_the_own_failsafe_window_counts_from_the_heartbeats_arrivals_not_from_a_
             heartbeat(GUIDED, a)
         assert vs.link == "configuring" and vs.control == "service"
         heartbeat(HOLD, hold_at)
+        # Rover's "GCS Failsafe Cleared" right after it (the vehicle's words of its failsafe)
+        m = rig.mav[1].statustext_encode(mavlink2.MAV_SEVERITY_INFO, b"GCS Failsafe Cleared")
+        rig.core.handle_mavlink(1, _frame(rig, 1, m), rig.now, arrived=hold_at + 0.1)
         assert (vs.control == "service") == own, (vs.control, vs.control_reason, vs.back_wall, t0)
+        assert vs.failsafe_wait is None
         if not own:
             # no longer "while its link was lost": the link had been back for longer than the window
             assert vs.control_reason == "left GUIDED/armed (mode 4, armed True) without a command of the service", \

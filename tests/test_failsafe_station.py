@@ -1,0 +1,199 @@
+"""``auto_resume_after_own_failsafe`` over the real thing, with the frames of an outage lost as
+a radio fade loses them: the SITL rover speaks UDP, through a fading UDP hop, to the UDP bridge
+(``UdpRouter``, the vehicle side on Zenoh, as for a real ArduPilot); the service is in process
+on a Zenoh session on ``tcp/127.0.0.1``; a ground station (system 255, pymavlink's codec) is on
+the rover's own UDP link, which does not fade.
+
+- A station's HOLD while the service's link is down is the human's: the service hears none of
+  it (the station's COMMAND_ACK went out during the fade), and the rover's HOLD, armed, seen
+  just after its link came back, is no failsafe the vehicle said it had: paused by its
+  operator, with the reason, whatever the setting.
+- The rover's own GCS failsafe for the service's link (``SYSID_MYGCS`` = the service's id):
+  its "GCS Failsafe" is lost in the fade, and its "GCS Failsafe Cleared", sent once the
+  service's heartbeat reaches it again, says it: taken back, GUIDED again."""
+
+from __future__ import annotations
+
+import select
+import socket
+import threading
+import time
+
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from conftest import free_port, open_zenoh_pair, station_command, wait_until
+from robustloc.bridges import keys
+from robustloc.bridges.autopilot import GUIDED, HOLD
+from robustloc.bridges.router import UdpRouter
+from robustloc.bridges.zenoh_session import declare_bearing_publisher
+from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.sim.scenarios import load_scenario
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+PAPER = load_scenario("paper-2016")
+HEARTBEAT_TIMEOUT = 3.0
+
+
+class UdpFade:
+    """A UDP hop 127.0.0.1:<port> -> ``upstream`` and back (replies go to the last sender):
+    :meth:`fade` drops every datagram both ways until :meth:`restore`, as a radio fade does
+    (nothing is queued: what is sent meanwhile is gone)."""
+
+    def __init__(self, upstream_port: int) -> None:
+        self.upstream = ("127.0.0.1", upstream_port)
+        self.near = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.near.bind(("127.0.0.1", 0))
+        self.port = self.near.getsockname()[1]
+        self.far = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.far.bind(("127.0.0.1", 0))
+        self.faded = threading.Event()
+        self.dropped = 0
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._peer: tuple[str, int] | None = None
+        self._thread = threading.Thread(target=self._pump, daemon=True)
+        self._thread.start()
+
+    def _pump(self) -> None:
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.near, self.far], [], [], 0.05)
+            with self._lock:
+                for sock in ready:
+                    try:
+                        data, addr = sock.recvfrom(65536)
+                    except BlockingIOError:   # drained by restore()
+                        continue
+                    except OSError:
+                        return
+                    if sock is self.near:
+                        self._peer = addr
+                    if self.faded.is_set():
+                        self.dropped += 1
+                        continue
+                    try:
+                        if sock is self.near:
+                            self.far.sendto(data, self.upstream)
+                        elif self._peer is not None:
+                            self.near.sendto(data, self._peer)
+                    except OSError:
+                        pass
+
+    def fade(self) -> None:
+        self.faded.set()
+
+    def restore(self) -> None:
+        """The fade ends: what queued on the hop's sockets meanwhile (sent during the fade, not
+        read yet) is dropped too, then datagrams pass again."""
+        with self._lock:
+            for sock in (self.near, self.far):
+                sock.setblocking(False)
+                try:
+                    while True:
+                        sock.recvfrom(65536)
+                        self.dropped += 1
+                except (BlockingIOError, OSError):
+                    pass
+            self.faded.clear()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.near.close()
+        self.far.close()
+
+
+class FadeRig:
+    """Rover (UDP) -> :class:`UdpFade` -> UdpRouter (Zenoh session b) -> service (session a);
+    a station (system 255) on the rover's own UDP link."""
+
+    def __init__(self, tmp_path, sitl_params=(), **cfg) -> None:
+        bridge_port, station_port = free_port("udp"), free_port("udp")
+        self.pair = open_zenoh_pair()
+        self.hop = UdpFade(bridge_port)
+        self.bridge = UdpRouter(self.pair.b, 1, f"udpin:127.0.0.1:{bridge_port}", endpoint_role="vehicle")
+        self.sitl = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=7, lockstep=False, params=tuple(sitl_params), udp=(
+            f"udpout:127.0.0.1:{self.hop.port}", f"udpout:127.0.0.1:{station_port}")))
+        # the goniometer's bearings on Zenoh (a sensor link of its own, which does not fade)
+        self.bearings = declare_bearing_publisher(self.pair.b, keys.bearing("robustloc", 1))
+        self.sitl.rover.bearing_sinks.append(lambda r: self.bearings.put(r.to_message().to_bytes()))
+        self.station = mavutil.mavlink_connection(f"udpin:127.0.0.1:{station_port}", source_system=255,
+                                                  source_component=190)
+        self.config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
+                                    heartbeat_timeout=HEARTBEAT_TIMEOUT, **cfg)
+
+    def close(self) -> None:
+        try:
+            self.sitl.stop()
+        finally:
+            self.bridge.stop()
+            self.bearings.undeclare()
+            self.station.close()
+            self.hop.close()
+            self.pair.b.close()
+            self.pair.a.close()
+
+
+def _faded_until_lost(rig: FadeRig, svc: Service) -> None:
+    """Driven a few steps, then the hop fades until the service has lost the vehicle."""
+    assert wait_until(lambda: svc.core.vehicles[1].steps >= 2, 60), svc.core.vehicles[1]
+    assert rig.sitl.state().mode == GUIDED and rig.sitl.state().armed
+    rig.hop.fade()
+    assert wait_until(lambda: svc.core.vehicles[1].link == "lost", HEARTBEAT_TIMEOUT + 10)
+
+
+@pytest.mark.parametrize("auto_resume", [True, False])
+def test_a_stations_hold_while_the_services_link_is_down_is_the_humans(tmp_path, auto_resume):
+    rig = FadeRig(tmp_path, auto_resume_after_own_failsafe=auto_resume)
+    try:
+        with rig.bridge, Service(rig.config, session=rig.pair.a) as svc:
+            rig.sitl.start()
+            assert rig.station.wait_heartbeat(timeout=10)
+            _faded_until_lost(rig, svc)
+            # MAVProxy's `mode HOLD` on the station's own link, while the service hears nothing
+            station_command(rig.station, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD)
+            assert rig.sitl.state().mode == HOLD and rig.sitl.state().armed and not rig.sitl.state().failsafe
+            acks = svc.core.counters["mavlink.ack_for_other"]
+            rig.hop.restore()
+            vs = svc.core.vehicles[1]
+            assert wait_until(lambda: vs.control == "paused-by-operator", 2 * HEARTBEAT_TIMEOUT + 10), \
+                (vs.link, vs.control, rig.sitl.state())
+            assert svc.core.counters["mavlink.ack_for_other"] == acks   # the station's ack was lost in the fade
+            why = vs.control_reason
+            assert why.startswith("left GUIDED/armed (mode 4, armed True) without a command of the service while "
+                                  "its link was lost"), why
+            if auto_resume:
+                assert "not resumed (auto_resume_after_own_failsafe)" in why and "GCS Failsafe" in why, why
+            n_modes = svc.core.counters["command.set_mode"]
+            held = time.monotonic()
+            while time.monotonic() - held < 3.0:   # the human's HOLD stands: nothing comes from the service
+                assert rig.sitl.state().mode == HOLD, rig.sitl.state()
+                assert svc.core.counters["command.set_mode"] == n_modes
+                time.sleep(0.05)
+            assert svc.core.health(worker_alive=True)["vehicles_paused_by_operator"] == [1]
+            assert svc.core.mission_status()["paused_by_operator"] == {1: why}
+    finally:
+        rig.close()
+
+
+def test_the_rovers_own_gcs_failsafe_for_the_services_link_is_resumed(tmp_path):
+    """No station drives it; the rover's GCS failsafe watches the service's heartbeat."""
+    params = (("FS_GCS_ENABLE", 1), ("SYSID_MYGCS", SERVICE_SYSTEM_ID), ("FS_TIMEOUT", 2.5), ("FS_ACTION", 2))
+    rig = FadeRig(tmp_path, params, auto_resume_after_own_failsafe=True)
+    try:
+        with rig.bridge, Service(rig.config, session=rig.pair.a) as svc:
+            rig.sitl.start()
+            _faded_until_lost(rig, svc)
+            assert wait_until(lambda: rig.sitl.state().failsafe and rig.sitl.state().mode == HOLD, 10)
+            legs = rig.sitl.state().legs_completed
+            rig.hop.restore()
+            vs = svc.core.vehicles[1]
+            assert wait_until(lambda: rig.sitl.state().mode == GUIDED and vs.link == "ready",
+                              2 * HEARTBEAT_TIMEOUT + 10), (vs.link, vs.control, vs.control_reason, rig.sitl.state())
+            assert vs.control == "service" and not rig.sitl.state().failsafe
+            assert svc.core.counters["vehicle.paused_by_operator"] == 0
+            assert wait_until(lambda: rig.sitl.state().legs_completed >= legs + 1, 60), rig.sitl.state()
+    finally:
+        rig.close()

@@ -1,0 +1,186 @@
+"""``auto_resume_after_own_failsafe``: the decision, in process over a real journal. A
+failsafe's mode (armed) seen just after the service's link came back is taken back only when
+the vehicle's own words say it was its GCS failsafe (Rover's "GCS Failsafe", or "GCS Failsafe
+Cleared" once the service's heartbeat reaches it again) and no other ground station was heard
+driving it around the outage; otherwise, or with no word within ``heartbeat_timeout`` s, the
+human wins. Over the SITL, a UDP fade and a station: tests/test_failsafe_station.py."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from robustloc.bridges.autopilot import GUIDED, HOLD, RTL
+from robustloc.service.vehicles import NO_FAILSAFE_WORDS, VehicleState, failsafe_words
+from test_faults_reboot import Rovers
+
+NOT_RESUMED = "; not resumed (auto_resume_after_own_failsafe): "
+LEFT = "left GUIDED/armed (mode 4, armed True) without a command of the service while its link was lost"
+
+
+@pytest.mark.parametrize("text,said", [
+    ("GCS Failsafe", True), ("GCS Failsafe Cleared", True), ("  GCS Failsafe\x00", True),
+    ("Throttle Failsafe", False), ("Throttle Failsafe Cleared", False), ("Failsafe - Continuing Auto Mode", False),
+    ("Mode HOLD (failsafe)", False), ("GCS Failsafe?", False),
+    ("PreArm: Throttle below failsafe", False),
+    ("Throttle armed", None), ("ArduRover V4.5.7", None), ("", None),
+])
+def test_which_words_are_a_gcs_failsafes(text, said):
+    assert failsafe_words(text.rstrip("\x00")) is said
+
+
+@pytest.mark.parametrize("station,other,gcs,after_restart,want", [
+    (None, None, 101.0, False, True),               # its words, after the outage began
+    (None, None, 99.0, False, None),                # words of an earlier failsafe, before it: none of this one
+    (None, None, None, False, None),                # no word yet
+    ((255, 98.0), None, 101.0, False, False),       # a station heard driving it just before the outage
+    ((255, 90.0), None, 101.0, False, True),        # ... long before it: not around this outage
+    ((255, 102.0), None, 101.0, False, False),      # ... during it (heard on its command key)
+    (None, ("Throttle Failsafe", 101.5), 101.0, False, False),   # its RC link's failsafe too
+    (None, ("Throttle Failsafe", 90.0), 101.0, False, True),     # ... an old one
+    (None, None, 5.0, True, True),                  # a restart of ours: all heard since it counts
+])
+def test_the_evidence_of_a_failsafe_for_the_services_link(station, other, gcs, after_restart, want):
+    vs = VehicleState(1, lost_heard=None if after_restart else 100.0, back_after_restart=after_restart,
+                      station_heard=station, other_failsafe_said=other, gcs_failsafe_said=gcs)
+    said, why = vs.failsafe_evidence(margin=3.0)
+    assert said is want
+    assert bool(why) == (want is False)
+    if station is not None and want is False:
+        assert why == f"a ground station (system {station[0]}) was heard driving it around the outage"
+    elif other is not None and want is False:
+        assert why == ('its own words name another failsafe ("Throttle Failsafe"), not the GCS failsafe of the '
+                       "service's link")
+
+
+def _lost(tmp_path, **cfg) -> Rovers:
+    """Driven 4 steps with ``auto_resume_after_own_failsafe``, then its heartbeat lost."""
+    rig = Rovers(tmp_path, vehicles=(1,), auto_resume_after_own_failsafe=cfg.pop("auto", True), **cfg)
+    for _ in range(4):
+        rig.step(1)
+    rig.now += 10.0
+    rig.core.tick(rig.now)
+    assert rig.core.vehicles[1].link == "lost"
+    return rig
+
+
+def _say(rig: Rovers, text: str) -> None:
+    rig.msg(1, rig.mav[1].statustext_encode(mavlink2.MAV_SEVERITY_WARNING, text.encode()))
+
+
+def _back(rig: Rovers, mode: int, seconds: float) -> None:
+    """Its heartbeat (``mode``, armed) and telemetry at 2 Hz for ``seconds`` s."""
+    for _ in range(int(seconds / 0.5)):
+        rig.heartbeat(1, mode, True)
+        rig.t_ms[1] += 500
+        rig.position(1)
+        rig.now += 0.5
+        rig.core.tick(rig.now)
+
+
+def _set_modes(rig: Rovers, since: int) -> list[int]:
+    return [int(m.param2) for vv, m in rig.out.sent[since:] if m.get_type() == "COMMAND_LONG"
+            and m.command == mavlink2.MAV_CMD_DO_SET_MODE]
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_its_gcs_failsafe_said_is_taken_back(tmp_path, when):
+    """"GCS Failsafe" recovered from the outage before the heartbeat in HOLD (taken at once),
+    or "GCS Failsafe Cleared" after it (nothing sent until it comes)."""
+    rig = _lost(tmp_path)
+    try:
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        if when == "before":
+            _say(rig, "GCS Failsafe")
+        _back(rig, HOLD, 1.0)
+        assert vs.control == "service"
+        if when == "after":
+            assert vs.failsafe_wait is not None and rig.out.sent[n:] == []   # nothing while it waits
+            assert rig.core.counters["vehicle.failsafe_words_awaited"] == 1
+            _say(rig, "GCS Failsafe Cleared")
+            assert vs.failsafe_wait is None and rig.core.counters["vehicle.own_failsafe_said"] == 1
+        _back(rig, HOLD, 2.0)
+        assert vs.control == "service" and GUIDED in _set_modes(rig, n)
+        assert rig.core.counters["vehicle.paused_by_operator"] == 0
+    finally:
+        rig.journal.close()
+
+
+def test_no_word_of_a_failsafe_is_a_humans_hold(tmp_path):
+    """A station's HOLD made while the service heard nothing: no word within heartbeat_timeout s
+    of arrivals, paused by its operator, the reason saying why it was not taken back."""
+    rig = _lost(tmp_path)
+    try:
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        _back(rig, HOLD, rig.config.heartbeat_timeout)
+        assert vs.control == "service" and vs.failsafe_wait is not None
+        _back(rig, HOLD, 1.0)
+        assert vs.control == "paused-by-operator" and vs.failsafe_wait is None
+        assert vs.control_reason == LEFT + NOT_RESUMED + NO_FAILSAFE_WORDS, vs.control_reason
+        assert rig.core.counters["vehicle.failsafe_unsaid"] == 1
+        assert rig.core.health(worker_alive=True)["vehicles_paused_by_operator"] == [1]
+        _say(rig, "GCS Failsafe Cleared")   # too late: the human's it stays
+        _back(rig, HOLD, 2.0)
+        assert vs.control == "paused-by-operator" and rig.out.sent[n:] == []
+    finally:
+        rig.journal.close()
+
+
+def test_a_station_heard_while_its_link_was_lost_makes_the_failsafe_the_humans(tmp_path):
+    """A station's HOLD on the vehicle's command key, heard while its link is lost (the service
+    is not driving it then, so it is no takeover yet): the HOLD seen after is the human's,
+    whatever the vehicle says of its failsafe."""
+    rig = _lost(tmp_path)
+    try:
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        station = mavlink2.MAVLink(None, 255, 190)
+        hold = station.command_long_encode(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0, 1, HOLD, 0, 0, 0, 0, 0)
+        rig.core.handle_other_station(1, mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(hold.pack(station)))[0])
+        assert vs.control == "service" and vs.station_heard[0] == 255
+        _say(rig, "GCS Failsafe")
+        _back(rig, HOLD, 1.0)
+        assert vs.control == "paused-by-operator"
+        assert vs.control_reason == LEFT + NOT_RESUMED + "a ground station (system 255) was heard driving it around " \
+                                                         "the outage", vs.control_reason
+        assert rig.out.sent[n:] == []
+    finally:
+        rig.journal.close()
+
+
+@pytest.mark.parametrize("then", ["throttle", "rtl"])
+def test_what_follows_while_its_words_are_awaited_can_make_it_the_humans(tmp_path, then):
+    """Its RC link's failsafe named, or its mode changed again, before a word of a GCS failsafe."""
+    rig = _lost(tmp_path)
+    try:
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        _back(rig, HOLD, 1.0)
+        assert vs.failsafe_wait is not None
+        if then == "throttle":
+            _say(rig, "Throttle Failsafe")
+            want = 'its own words name another failsafe ("Throttle Failsafe"), not the GCS failsafe of the ' \
+                   "service's link"
+        else:
+            _back(rig, RTL, 0.5)
+            want = "its mode changed again before it said a word of a GCS failsafe"
+        assert vs.control == "paused-by-operator" and vs.control_reason.endswith(NOT_RESUMED + want), \
+            vs.control_reason
+        _say(rig, "GCS Failsafe Cleared")
+        _back(rig, HOLD, 2.0)
+        assert vs.control == "paused-by-operator" and rig.out.sent[n:] == []
+    finally:
+        rig.journal.close()
+
+
+def test_off_by_default_a_failsafe_said_is_still_the_operators(tmp_path):
+    rig = _lost(tmp_path, auto=False)
+    try:
+        vs = rig.core.vehicles[1]
+        _say(rig, "GCS Failsafe")
+        _back(rig, HOLD, 0.5)
+        assert vs.control == "paused-by-operator" and vs.control_reason == LEFT, vs.control_reason
+        assert rig.core.counters["vehicle.failsafe_words_awaited"] == 0 and vs.failsafe_wait is None
+        assert math.isfinite(vs.gcs_failsafe_said)
+    finally:
+        rig.journal.close()
