@@ -60,6 +60,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import re
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -160,9 +161,11 @@ FAILSAFE_MODES = frozenset((autopilot.Mode.HOLD, autopilot.Mode.RTL, autopilot.M
 #: the words ArduPilot Rover says of its GCS failsafe (Rover/failsafe.cpp, STATUSTEXT): "GCS
 #: Failsafe" (WARNING) as it takes its FS_ACTION, "GCS Failsafe Cleared" (INFO) once the
 #: heartbeat of its SYSID_MYGCS comes back, before any heartbeat that is not MAV_STATE_CRITICAL.
-#: Any other text naming a failsafe ("Throttle Failsafe": its RC link's) is no failsafe of the
-#: service's link (:func:`failsafe_words`)
+#: The same words of another failsafe ("Throttle Failsafe": its RC link's) name no failsafe of
+#: the service's link (:func:`failsafe_words`)
 GCS_FAILSAFE_TEXTS = ("GCS Failsafe", "GCS Failsafe Cleared")
+#: Rover's words of any failsafe event: "<type> Failsafe", "<type> Failsafe Cleared"
+FAILSAFE_TEXT = re.compile(r"(?P<kind>[A-Za-z][A-Za-z0-9 ]*) Failsafe( Cleared)?")
 #: why a failsafe's mode after an outage is not taken back when the vehicle never said it was its GCS failsafe
 NO_FAILSAFE_WORDS = ('no word of a GCS failsafe from the vehicle ("GCS Failsafe" or "GCS Failsafe Cleared") '
                      "within heartbeat_timeout s of that heartbeat")
@@ -209,13 +212,14 @@ class Mission(enum.StrEnum):
 
 
 def failsafe_words(text: str) -> bool | None:
-    """What an autopilot's STATUSTEXT says of a failsafe: True, its GCS failsafe
-    (GCS_FAILSAFE_TEXTS, as Rover says them); False, another failsafe (a text that names one
-    otherwise, e.g. "Throttle Failsafe"); None, nothing of a failsafe."""
+    """What an autopilot's STATUSTEXT says of a failsafe event, in Rover's words
+    (FAILSAFE_TEXT): True, its GCS failsafe (GCS_FAILSAFE_TEXTS); False, another failsafe
+    ("Throttle Failsafe"); None, no failsafe event ("PreArm: Throttle below failsafe", "Mode
+    HOLD")."""
     text = text.strip()
     if text in GCS_FAILSAFE_TEXTS:
         return True
-    return False if "failsafe" in text.lower() else None
+    return False if FAILSAFE_TEXT.fullmatch(text) else None
 
 
 def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
