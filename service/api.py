@@ -21,7 +21,7 @@ from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.service.vehicles import (
-    BOOT_LIKE_WAIT, MISSED_WINDOW, NOT_READY_COMMANDS, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase,
+    BOOT_LIKE_WAIT, MISSED_WINDOW, NOT_READY_COMMANDS, NOT_RESUMED, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase,
 )
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
@@ -80,6 +80,11 @@ REPLY_SCHEMAS = {
                            "vehicles_not_ready": {"type": "array", "items": {"type": "integer"}},
                            "vehicles_paused_by_operator": {"type": "array", "items": {"type": "integer"}},
                            "paused_by_operator": {"type": "integer"},
+                           "not_resumed": {
+                               "description": "per vehicle (its id as a string) paused by its operator although "
+                                              "auto_resume_after_own_failsafe is on: why its failsafe's mode was "
+                                              "not taken for the vehicle's own failsafe",
+                               **_INT_MAP, "additionalProperties": {"type": "string"}},
                            "estimator_failures": {"type": "integer"},
                            "input_behind": {"type": "boolean"},
                            "other_services": {"type": "array", "items": {"type": "string"}},
@@ -414,7 +419,10 @@ class ServiceApi:
                 "vehicles_lost": lost, "vehicles_rebooted": rebooted, "vehicles_not_ready": not_ready,
                 "input_behind": behind,
                 "vehicles_paused_by_operator": [v for v, vs in self.vehicles.items() if vs.control == Control.OPERATOR],
-                "paused_by_operator": self.counters.get("vehicle.paused_by_operator", 0), "uptime_s": round(now - self.started_wall, 3),
+                "paused_by_operator": self.counters.get("vehicle.paused_by_operator", 0),
+                "not_resumed": {v: vs.control_reason.partition(NOT_RESUMED)[2] for v, vs in self.vehicles.items()
+                                if vs.control == Control.OPERATOR and NOT_RESUMED in vs.control_reason},
+                "uptime_s": round(now - self.started_wall, 3),
                 "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),
                 "estimator_failures": self.counters.get("estimator.failures", 0)}
 

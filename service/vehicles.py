@@ -166,6 +166,9 @@ FAILSAFE_MODES = frozenset((autopilot.Mode.HOLD, autopilot.Mode.RTL, autopilot.M
 GCS_FAILSAFE_TEXTS = ("GCS Failsafe", "GCS Failsafe Cleared")
 #: Rover's words of any failsafe event: "<type> Failsafe", "<type> Failsafe Cleared"
 FAILSAFE_TEXT = re.compile(r"(?P<kind>[A-Za-z][A-Za-z0-9 ]*) Failsafe( Cleared)?")
+#: what follows a takeover's reason when ``auto_resume_after_own_failsafe`` did not take the vehicle
+#: back (then why not: health's ``not_resumed``)
+NOT_RESUMED = "; not resumed (auto_resume_after_own_failsafe): "
 #: why a failsafe's mode after an outage is not taken back when the vehicle never said it was its GCS failsafe
 NO_FAILSAFE_WORDS = ('no word of a GCS failsafe from the vehicle ("GCS Failsafe" or "GCS Failsafe Cleared") '
                      "within heartbeat_timeout s of that heartbeat")
@@ -1207,7 +1210,7 @@ class VehicleControl:
                     # Rover says "GCS Failsafe Cleared" once the service's heartbeat reaches it
                     # again (its "GCS Failsafe" went out while the link was down): nothing is
                     # sent until it comes, or heartbeat_timeout s of arrivals pass without it
-                    vs.failsafe_wait = (reason + "; not resumed (auto_resume_after_own_failsafe): ",
+                    vs.failsafe_wait = (reason + NOT_RESUMED,
                                         arrived + self.config.heartbeat_timeout)
                     self.counters["vehicle.failsafe_words_awaited"] += 1
                     log.info("vehicle %d in %s, armed, as its link came back: nothing sent until it says it was its "
@@ -1215,7 +1218,7 @@ class VehicleControl:
                              self.config.heartbeat_timeout)
                 elif auto:
                     why_not = why_not or "its mode changed again before it said a word of a GCS failsafe"
-                    self._operator_takeover(vs, f"{reason}; not resumed (auto_resume_after_own_failsafe): {why_not}")
+                    self._operator_takeover(vs, reason + NOT_RESUMED + why_not)
                 elif not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times) and (
                         silent or vs.back_since is not None):
                     # what an autopilot's first heartbeat after its boot looks like (disarmed, its

@@ -30,6 +30,7 @@ from robustloc.bridges.router import UdpRouter
 from robustloc.bridges.zenoh_session import declare_bearing_publisher
 from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
 from robustloc.service.daemon import Service
+from robustloc.service.vehicles import NOT_RESUMED
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
@@ -172,7 +173,9 @@ def test_a_stations_hold_while_the_services_link_is_down_is_the_humans(tmp_path,
                 assert rig.sitl.state().mode == HOLD, rig.sitl.state()
                 assert svc.core.counters["command.set_mode"] == n_modes
                 time.sleep(0.05)
-            assert svc.core.health(worker_alive=True)["vehicles_paused_by_operator"] == [1]
+            health = svc.core.health(worker_alive=True)
+            assert health["vehicles_paused_by_operator"] == [1]
+            assert health["not_resumed"] == ({1: why.partition(NOT_RESUMED)[2]} if auto_resume else {}), health
             assert svc.core.mission_status()["paused_by_operator"] == {1: why}
     finally:
         rig.close()

@@ -13,10 +13,9 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.bridges.autopilot import GUIDED, HOLD, RTL
-from robustloc.service.vehicles import NO_FAILSAFE_WORDS, VehicleState, failsafe_words
+from robustloc.service.vehicles import NO_FAILSAFE_WORDS, NOT_RESUMED, VehicleState, failsafe_words
 from test_faults_reboot import Rovers
 
-NOT_RESUMED = "; not resumed (auto_resume_after_own_failsafe): "
 LEFT = "left GUIDED/armed (mode 4, armed True) without a command of the service while its link was lost"
 
 
@@ -120,7 +119,8 @@ def test_no_word_of_a_failsafe_is_a_humans_hold(tmp_path):
         assert vs.control == "paused-by-operator" and vs.failsafe_wait is None
         assert vs.control_reason == LEFT + NOT_RESUMED + NO_FAILSAFE_WORDS, vs.control_reason
         assert rig.core.counters["vehicle.failsafe_unsaid"] == 1
-        assert rig.core.health(worker_alive=True)["vehicles_paused_by_operator"] == [1]
+        health = rig.core.health(worker_alive=True)
+        assert health["vehicles_paused_by_operator"] == [1] and health["not_resumed"] == {1: NO_FAILSAFE_WORDS}
         _say(rig, "GCS Failsafe Cleared")   # too late: the human's it stays
         _back(rig, HOLD, 2.0)
         assert vs.control == "paused-by-operator" and rig.out.sent[n:] == []
@@ -180,6 +180,7 @@ def test_off_by_default_a_failsafe_said_is_still_the_operators(tmp_path):
         _say(rig, "GCS Failsafe")
         _back(rig, HOLD, 0.5)
         assert vs.control == "paused-by-operator" and vs.control_reason == LEFT, vs.control_reason
+        assert rig.core.health(worker_alive=True)["not_resumed"] == {}
         assert rig.core.counters["vehicle.failsafe_words_awaited"] == 0 and vs.failsafe_wait is None
         assert math.isfinite(vs.gcs_failsafe_said)
     finally:
