@@ -301,11 +301,11 @@ class MavlinkLink:
         one the link's thread is on, else the first in its inbox; None when none waits.
         Frames are delivered in arrival order, so none that arrived before it has been
         missed, and every one after it may still be waiting."""
-        handling = self._handling
+        with self._inbox.mutex:   # the thread takes a frame and notes it as handled under this lock (_take)
+            handling = self._handling
+            head = self._inbox.queue[0] if self._inbox.queue else None
         if handling is not None:
             return handling
-        with self._inbox.mutex:
-            head = self._inbox.queue[0] if self._inbox.queue else None
         return head[2] if head else None
 
     def add_callback(self, fn: MessageCallback) -> None:
@@ -536,10 +536,7 @@ class MavlinkLink:
     def _run(self) -> None:
         wake = 1.0 if self._signer is None else min(1.0, self._signer.config.persist_interval)
         while not self._closed.is_set():
-            try:
-                item = self._inbox.get(timeout=wake)
-            except queue.Empty:
-                item = ()
+            item = self._take(wake)
             if item is None:
                 return
             if item and self._closed.is_set():   # closed while it waited: not delivered
@@ -547,7 +544,6 @@ class MavlinkLink:
                 return
             if item:
                 data, self._late, self._arrived, peer = item
-                self._handling = self._arrived
                 try:
                     self._handle_peer(data) if peer else self._handle(data)
                 finally:
@@ -555,6 +551,22 @@ class MavlinkLink:
             if self._signer is not None:
                 with self._codec_lock:
                     self._signer.maybe_persist()
+
+    def _take(self, timeout: float) -> tuple | None:
+        """The inbox's next item, or () when none comes within ``timeout`` s. A frame is taken
+        out and noted as the one being handled under the inbox's lock, so that
+        :meth:`undelivered_since` never looks between the two and misses it."""
+        inbox = self._inbox
+        with inbox.not_empty:
+            if not inbox.queue:
+                inbox.not_empty.wait(timeout)
+            if not inbox.queue:
+                return ()
+            item = inbox.queue.popleft()
+            inbox.not_full.notify()
+            if item is not None:
+                self._handling = item[2]
+            return item
 
     def _handle(self, data: bytes) -> None:
         chunks, _ = split_frames(data, final=True)
