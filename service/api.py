@@ -25,6 +25,15 @@ from robustloc.service.vehicles import (
 )
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
+#: in a start's or resume's reply: it waited for the frames of its vehicles that arrived before it
+_WAITED = {"description": "in a start's or resume's reply: it waited for the frames of its vehicles that "
+                          "arrived before it (service/mission)",
+           "type": "object", "required": ["s", "vehicles", "complete"],
+           "properties": {"s": {"description": "s from the request's arrival to its taking", "type": "number"},
+                          "vehicles": {"type": "array", "items": {"type": "integer"}},
+                          "complete": {"description": "every frame they sent before it was taken first (false: "
+                                                      "the wait's bound ran out, or a pause or stop came)",
+                                       "type": "boolean"}}}
 _MISSION = {"type": "object", "required": ["state", "reason", "steps", "max_steps", "paused_by_operator"],
             "properties": {"state": {"enum": [s.value for s in Mission]}, "reason": {"type": "string"},
                            "steps": {**_INT_MAP, "additionalProperties": {"type": "integer"}},
@@ -32,7 +41,8 @@ _MISSION = {"type": "object", "required": ["state", "reason", "steps", "max_step
                            "paused_by_operator": {**_INT_MAP, "additionalProperties": {"type": "string"}},
                            "note": {"description": "in a command's reply: \"already <state>\" when the mission "
                                                    "was in the state the command asks for (nothing changed)",
-                                    "type": "string"}}}
+                                    "type": "string"},
+                           "waited": _WAITED}}
 #: the run-time keys of a config reply, typed as ServiceConfig declares them
 _RUNTIME_PROPERTIES = {f.name: {"type": {"int": "integer", "float": "number", "bool": "boolean", "str": "string"}[f.type]}
                        for f in fields(ServiceConfig) if f.name in RUNTIME_KEYS}
@@ -52,6 +62,9 @@ REPLY_SCHEMAS = {
                            "journal": {"type": "object"}, "timings": {"type": "object"},
                            "dropped": {"type": "integer"}, "pushed_back": {"type": "integer"},
                            "behind": {"type": "boolean"},
+                           "commands_waiting": {"description": "starts and resumes waiting for the frames of "
+                                                               "their vehicles that arrived before them",
+                                                "type": "integer"},
                            "links": {**_INT_MAP, "additionalProperties": {
                                "type": "object", "additionalProperties": {"type": "integer"}}}}}, _REFUSED],
     },
@@ -287,6 +300,31 @@ class ServiceApi:
             self._count_blind_afresh(vs, why)
             return True
         return False
+
+    def command_order(self, name: str, payload: bytes) -> tuple[int, ...] | None:
+        """Where request ``payload`` to queryable ``name`` goes among the vehicles' frames
+        (service.daemon): the vehicles whose frames that arrived before it it is taken after,
+        for a start or resume (it hands them to the service: an operator's change that came
+        first is taken first); ``()`` for a pause or stop (they take control away: taken at once,
+        with every request before them); None for any other (a read, a config change, a request
+        that is refused): answered in its turn, nothing to order."""
+        if name != "mission" or not payload or len(payload) > MAX_PAYLOAD:
+            return None
+        try:
+            request = _DECODE_REQUEST(payload.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError, RecursionError):
+            return None
+        if not isinstance(request, dict):
+            return None
+        command, vehicle = request.get("command"), request.get("vehicle")
+        if command in ("pause", "stop") and vehicle is None:
+            return ()
+        if command not in ("start", "resume"):
+            return None
+        if vehicle is None:
+            return tuple(self.vehicles)
+        named = command == "resume" and isinstance(vehicle, int) and not isinstance(vehicle, bool)
+        return (vehicle,) if named and vehicle in self.vehicles else None
 
     def request(self, name: str, payload: bytes) -> dict[str, Any]:
         """Answer a ``config`` or ``mission`` queryable request with a payload (JSON bytes):

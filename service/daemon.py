@@ -7,7 +7,9 @@ Threads (STYLE §1: the only module with sessions, threads and an event loop):
   A MAVLink sample's bytes and arrival go to its link's inbox (unbounded) and are decoded
   on the link's thread, which hands the messages on to the worker's queue (and waits
   there when it is full: push-back); bearings go through a Zenoh channel to a pump
-  thread; queries are answered at once or handed to the worker without waiting;
+  thread; queries are answered at once or handed to the worker without waiting, stamped
+  with their arrival: a start or resume is taken after every frame of its vehicles that
+  arrived before it (and before any that arrived after), a pause or stop at once;
 - one worker owns the core (graph, planner, journal) and drains the queue;
 - a heartbeat thread sends our HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER) at 1 Hz to every
   vehicle, only while the worker is alive (it refreshes a watchdog every loop).
@@ -97,6 +99,10 @@ RIVAL_PROBE = 3.0
 #: s a request queued for the worker (a write, a mission status) waits before it is answered
 #: with an error instead (the worker stuck: a stalled journal write); the client waits 10 s
 QUERY_TIMEOUT = 5.0
+#: s at most a start or resume waits (and at most backlog_grace) for the frames of its
+#: vehicles that arrived before it and are not taken yet (a link's thread behind): below
+#: QUERY_TIMEOUT and the client's 10 s, so it is answered
+ORDER_WAIT = 3.0
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
 #: what the service publishes; each key also answers a get with its latest sample(s)
 PUBLISHED = ("estimate", "plan", "diagnostics")
@@ -217,7 +223,7 @@ class Service:
         self._others: set[str] = set()
         self._others_lock = threading.Lock()
         self.withheld = 0   # commands not sent because another service was on the prefix
-        #: requests queued for the worker: id -> (monotonic s queued, name, query); the worker or
+        #: requests queued for the worker: id -> (monotonic s it arrived and queued, name, query); the worker or
         #: the expiry (the heartbeat thread) takes each out, and only the one that does answers it
         self._queries: dict[int, tuple[float, str, Any]] = {}
         self._queries_lock = threading.Lock()
@@ -257,6 +263,14 @@ class Service:
         #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
         self.listeners: list[Any] = []
         self._bearing_sources: dict[str, int] = {}   # a bearing publisher's id -> its vehicle
+        #: vehicle -> arrivals (monotonic s, oldest first) of its link's inputs handed to the
+        #: worker's queue and not taken yet: appended on the link's thread, taken by the worker
+        self._link_inputs: dict[int, collections.deque] = {v: collections.deque() for v in config.vehicles}
+        #: mission requests that hand vehicles to the service, waiting (on the worker) for the
+        #: frames of theirs that arrived before them (_take_commands), oldest first, and the
+        #: starts and resumes behind them: (arrived, vehicles, name, query, payload, monotonic s
+        #: the worker took it off its queue)
+        self._commands: collections.deque = collections.deque()
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Service":
@@ -776,13 +790,20 @@ class Service:
         if msg.get_type() == "HEARTBEAT" and autopilot.from_autopilot(msg, vehicle, self.config.autopilot_component) \
                 and autopilot.not_rover(msg) is None:   # what the worker takes as its heartbeat (handle_mavlink)
             self._heard[vehicle] = arrived
+        # noted before it queues (the worker's queue may be full): a request that came after it waits for it
+        self._link_inputs[vehicle].append(arrived)
         self._enqueue(("mavlink", vehicle, msg, link.late, arrived))
 
     def _on_station(self, vehicle: int, msg: Any) -> None:
         """Another node's message to ``vehicle`` (on the link's thread): only those that drive
         it go to the worker."""
         if autopilot.takeover_by(msg, vehicle) is not None:
-            self._enqueue(("station", vehicle, msg))
+            link = self.links.get(vehicle)
+            if link is None:
+                self.dropped += 1
+                return
+            self._link_inputs[vehicle].append(link.arrived)
+            self._enqueue(("station", vehicle, msg, link.arrived))
 
     def _on_bearing(self, sample: zenoh.Sample) -> None:
         try:   # only the canonical key is a vehicle's (an ACL on it is not sidestepped by "01")
@@ -832,8 +853,9 @@ class Service:
 
     def _queue_request(self, name: str, query: zenoh.Query, payload: bytes) -> None:
         """Hand a request to the worker, to be answered by it or, after QUERY_TIMEOUT s, by
-        its expiry (:meth:`_expire_queries`). On Zenoh's thread, which must not wait: with the
-        worker's queue full it is refused at once (nothing done, counted)."""
+        its expiry (:meth:`_expire_queries`), stamped with its arrival (monotonic s, on Zenoh's
+        thread, as a vehicle's frames are: MavlinkLink.arrived). On Zenoh's thread, which must
+        not wait: with the worker's queue full it is refused at once (nothing done, counted)."""
         with self._queries_lock:
             qid = self._next_query
             self._next_query += 1
@@ -841,14 +863,16 @@ class Service:
         try:
             self._queue.put_nowait(("query", name, query, payload, qid))
         except queue.Full:
-            if self._take_query(qid):
+            if self._take_query(qid) is not None:
                 self._refuse_query(name, query, [f"the worker is behind on its input ({self._queue.qsize()} "
                                                  "inputs queued): ask again"])
 
-    def _take_query(self, qid: int) -> bool:
-        """Take request ``qid`` to answer it (False: it was answered already, by its expiry)."""
+    def _take_query(self, qid: int) -> float | None:
+        """Take request ``qid`` to answer it: its arrival (monotonic s), None if it was answered
+        already, by its expiry."""
         with self._queries_lock:
-            return self._queries.pop(qid, None) is not None
+            taken = self._queries.pop(qid, None)
+        return None if taken is None else taken[0]
 
     def _refuse_query(self, name: str, query: zenoh.Query, problems: list[str]) -> None:
         why = f"service/{name}: not answered, nothing done: {'; '.join(problems)}"
@@ -910,6 +934,7 @@ class Service:
                             self._fell_behind()   # a whole batch and more queued: behind until it drains
                 while self._counts:
                     self._handle(core, self._counts.popleft(), time.monotonic())
+                self._take_commands(core, time.monotonic())
                 core.tick(time.monotonic())
                 # inputs first: the snapshot waits for a quiet moment (at most SNAPSHOT_AGE s)
                 if self._queue.empty() or time.monotonic() - self._refreshed > SNAPSHOT_AGE:
@@ -930,7 +955,9 @@ class Service:
     def _drop_left(self) -> None:
         """The worker has ended: what its queue (and the room beside it) still holds is never
         handled: counted ``dropped``; a request among it is answered with an error."""
-        left = list(self._counts)
+        left = [("query", name, query, payload, None) for _a, _v, name, query, payload, _t in self._commands]
+        self._commands.clear()
+        left += list(self._counts)
         self._counts.clear()
         while True:
             try:
@@ -939,7 +966,7 @@ class Service:
                 break
         for item in left:
             if item[0] == "query":
-                if self._take_query(item[4]):
+                if item[4] is None or self._take_query(item[4]) is not None:   # (None: taken already, waiting)
                     why = f"service/{item[1]}: not answered, nothing done: the service is stopping"
                     try:
                         item[2].reply_err(json.dumps({"ok": False, "error": why}).encode())
@@ -954,12 +981,23 @@ class Service:
             if kind == "bearing":
                 core.handle_bearing_payload(item[1], item[2], now, received=item[3], attachment=item[4])
             elif kind == "mavlink":
-                core.handle_mavlink(item[1], item[2], now, late=item[3], arrived=item[4])
+                if self._commands:   # a request that arrived before this frame goes first
+                    self._take_commands(core, now, before=(item[1], item[4]))
+                try:
+                    core.handle_mavlink(item[1], item[2], now, late=item[3], arrived=item[4])
+                finally:
+                    self._link_input_taken(item[1])
             elif kind == "station":
-                core.handle_other_station(item[1], item[2])
+                if self._commands:
+                    self._take_commands(core, now, before=(item[1], item[3]))
+                try:
+                    core.handle_other_station(item[1], item[2])
+                finally:
+                    self._link_input_taken(item[1])
             elif kind == "query":
-                if self._take_query(item[4]):
-                    self._answer(core, item[1], item[2], item[3])
+                arrived = self._take_query(item[4])
+                if arrived is not None:
+                    self._request(core, item[1], item[2], item[3], arrived, now)
             elif kind == "refused":   # a request a callback refused at once: counted here
                 core.reject(item[1], item[2])
             elif kind == "missed":
@@ -969,8 +1007,83 @@ class Service:
         except RobustlocError as exc:
             core.reject(kind, str(exc))
 
-    def _answer(self, core: ServiceCore, name: str, query: zenoh.Query, payload: bytes) -> None:
-        body = json.dumps(core.request(name, payload)).encode()
+    def _request(self, core: ServiceCore, name: str, query: zenoh.Query, payload: bytes, arrived: float,
+                 now: float) -> None:
+        """A request taken off the queue. A start or resume hands vehicles to the service: it
+        is taken once every frame of theirs that arrived before it has been (an operator's
+        HOLD that came first is the operator's, taken before the hand-back; one that came
+        after is a takeover after it), at most min(ORDER_WAIT, backlog_grace) s after it
+        arrived; a start or resume after it waits behind it. A pause or stop takes control
+        away: at once, with every start or resume waiting before it. Any other (a read, a
+        config change, a request refused) is answered now."""
+        vehicles = core.command_order(name, payload)
+        if vehicles is None:
+            self._answer(core, name, query, payload)
+            return
+        if vehicles == ():   # a pause or stop: nothing it does waits for a vehicle's frames
+            self._take_commands(core, now, cut_short=True)
+            self._answer(core, name, query, payload)
+            return
+        self._commands.append((arrived, vehicles, name, query, payload, now))
+        self._take_commands(core, now)
+
+    def _taken_before(self, vehicle: int, arrived: float) -> bool:
+        """Every frame of ``vehicle`` that arrived before ``arrived`` (monotonic s) has been
+        taken by the worker: none waits on its link's thread nor in the worker's queue."""
+        link = self.links.get(vehicle)
+        # the link first: a frame it hands on meanwhile is in _link_inputs by the time that is read
+        oldest = link.undelivered_since() if link is not None else None
+        inputs = self._link_inputs.get(vehicle)
+        if inputs:
+            oldest = inputs[0] if oldest is None else min(oldest, inputs[0])
+        return oldest is None or oldest > arrived
+
+    def _link_input_taken(self, vehicle: int) -> None:
+        """The oldest input of ``vehicle``'s link in the worker's queue has been taken."""
+        inputs = self._link_inputs.get(vehicle)
+        if inputs:
+            inputs.popleft()
+
+    def _take_commands(self, core: ServiceCore, now: float, cut_short: bool = False,
+                       before: tuple[int, float] | None = None) -> None:
+        """Take the waiting requests (oldest first) whose vehicles' frames from before them have
+        all been taken, or whose wait ran out (min(ORDER_WAIT, backlog_grace) s after its
+        arrival); ``before`` (vehicle, arrival of an input of its link about to be taken): only
+        those up to the last of the vehicle's that arrived before that input (it goes after
+        them); ``cut_short``: all of them now (a pause or stop came). Each is answered with
+        ``waited``: how long, for which vehicles, and whether every frame of theirs from
+        before it was taken first."""
+        if not self._commands:
+            return
+        bound = min(ORDER_WAIT, self.config.backlog_grace)
+        while self._commands:
+            arrived, vehicles, name, query, payload, taken = self._commands[0]
+            late = [v for v in vehicles if not self._taken_before(v, arrived)]
+            # an input that came after it (or after one behind it) is about to be taken: it goes
+            # first (the vehicle's frames before it are all taken: this one is the oldest left)
+            overtaken = before is not None and any(before[0] in c[1] and c[0] < before[1] for c in self._commands)
+            if not overtaken and (before is not None or (late and not cut_short and now - arrived <= bound)):
+                return
+            self._commands.popleft()
+            waited = None
+            if now > taken or late:   # it waited (not answered as the worker took it)
+                waited = {"s": round(now - arrived, 3), "vehicles": list(vehicles), "complete": not late}
+                core.counters["mission.command_waited"] += 1
+            if late:
+                core.counters["mission.command_order_cut"] += 1
+                why = ("a pause or stop came" if cut_short else
+                       f"a frame of vehicle {before[0]} from after it came" if overtaken else f"waited {bound:g} s")
+                log.warning("service/%s %s taken %.2f s after it arrived with frames of vehicles %s that arrived "
+                            "before it not taken yet (%s): a change among them is taken after it", name,
+                            payload[:80].decode("utf-8", "replace"), now - arrived, late, why)
+            self._answer(core, name, query, payload, waited=waited)
+
+    def _answer(self, core: ServiceCore, name: str, query: zenoh.Query, payload: bytes,
+                waited: dict[str, Any] | None = None) -> None:
+        reply = core.request(name, payload)
+        if waited is not None and reply.get("ok"):
+            reply["mission"]["waited"] = waited
+        body = json.dumps(reply).encode()
         # read your writes: a state or health query sent after this reply sees the change
         # (the snapshots are otherwise refreshed when the input queue is quiet)
         self._refresh_snapshots()
@@ -1006,6 +1119,7 @@ class Service:
         state["dropped"] = self.dropped
         state["pushed_back"] = self.pushed_back
         state["behind"] = self._behind_since is not None
+        state["commands_waiting"] = len(self._commands)   # starts and resumes waiting for frames before them
         # each link's counters, and how many of its samples wait to be decoded (and the most that did)
         state["links"] = {v: {**link.stats, **link.backlog} for v, link in self.links.items()}
         health = core.health(worker_alive=True)
