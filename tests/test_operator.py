@@ -198,10 +198,12 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
                 assert wait_until(lambda: math.dist(sitl.state().believed[:2], there) < 0.05, 60), \
                     (sitl.state(), there, out.lines[-10:])
             assert wait_until(lambda: not sitl.state().moving, 30), sitl.state()
-            # the resume answers what the service has seen of the operator: its last command
-            # (HOLD; the "guided" when it arrives), by the ack of it and the heartbeat of its
-            # mode. One the service takes only after the resume (its frames still queued under
-            # load) is a change of the operator's after it, which pauses the vehicle again, as it must
+            # the operator hands it back once the rover shows its last command (HOLD; the
+            # "guided" when it arrives): the ack of it and the heartbeat of its mode. A frame
+            # that arrived before the resume is taken before it, however late its link's thread
+            # decodes it (tests/test_handback_order.py); one the rover sends only after the
+            # resume (its heartbeat is 1 Hz) is a change of the operator's after it, which
+            # pauses the vehicle again, as it must: so the test waits for the service to have it
             assert wait_until(lambda: svc.core.counters["mavlink.ack_for_other"] > acks and
                               vs.mode == (HOLD if stop == "held" else GUIDED) == sitl.state().mode, 10), \
                 repr((vs.mode, svc.core.counters["mavlink.ack_for_other"], acks, sitl.state(), out.lines[-10:]))
