@@ -8,7 +8,9 @@ rebuild the graph (:func:`robustloc.service.recovery.replay_events`).
 Table ``events(seq INTEGER PRIMARY KEY, kind TEXT, vehicle INTEGER, payload TEXT (JSON),
 wall REAL)``; kinds: ``config``, ``vehicle``, ``odometry``, ``bearing``, ``update`` (the estimator
 ran one update over the events since the previous one), ``plan``, ``mission``, ``control`` (a
-vehicle paused by its operator, or resumed), ``origin`` (the world frame's geodetic origin,
+vehicle paused by its operator, with when it was taken, the arrival at the service's target it
+awaited the step's bearing at, and its telemetry samples of then; or resumed; or a link fact
+of what the service left it in), ``origin`` (the world frame's geodetic origin,
 the first EKF origin a vehicle sent).
 Bursts are group-committed (:meth:`Journal.append_many`: one transaction, one fsync).
 

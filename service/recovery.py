@@ -18,6 +18,7 @@ names each setting it decided otherwise (docs/configuration.md).
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -265,8 +266,9 @@ class Recovery:
         completing: list[VehicleState] = []      # vehicles whose step the next update completes
         completed: list[VehicleState] = []       # ... and those the last update completed
         last_plans: dict[int, dict[str, Any]] = {}   # vehicle -> its last journaled plan
-        #: vehicle -> the telemetry samples (t s, x, y) its updates were planned from, newest last
-        plan_samples: dict[str, deque] = {}
+        #: vehicle -> the telemetry samples (t s, x, y) journaled: those its updates were planned
+        #: from and those of a takeover (:meth:`VehicleState.takeover_fact`), in journal order
+        samples: dict[str, deque] = {}
         for ev in self.journal.events():
             progress(self.restored_events)   # the events replayed before this one
             self.restored_events += 1
@@ -291,7 +293,8 @@ class Recovery:
                     if Control.OPERATOR in (was, p["control"]):   # the state it is in is an operator's
                         vs.left_as, vs.own_change, vs.journaled_link = None, None, None
                     if p["control"] == Control.OPERATOR:
-                        vs.control, vs.control_reason = Control.OPERATOR, p.get("reason", "")
+                        self._restore_takeover(vs, ev, samples.setdefault(str(vs.vehicle),
+                                                                          deque(maxlen=ANCHOR_SAMPLES)))
                     elif was == Control.OPERATOR:   # handed back by a resume: as live
                         vs.handed_back()
                     else:   # a held vehicle's start or resume: count afresh, as live
@@ -328,7 +331,7 @@ class Recovery:
             if ev.kind == "update":
                 plan_from, planned = p.get("plan_from", {}), set()
                 for key, sample in plan_from.items():
-                    plan_samples.setdefault(key, deque(maxlen=ANCHOR_SAMPLES)).append(sample)
+                    samples.setdefault(key, deque(maxlen=ANCHOR_SAMPLES)).append(sample)
                 completed, completing = completing, []
             if vs is None:
                 continue
@@ -351,7 +354,7 @@ class Recovery:
             # where each vehicle was known to be over the reorder window: what a late bearing, and
             # one between then and its first live sample, is placed from, by the rule of a gap
             # of its telemetry (BearingIntake._placement)
-            vs.anchors = restart_anchors(vs, plan_samples.get(str(vs.vehicle), ()), self.config.reorder_window)
+            vs.anchors = restart_anchors(vs, samples.get(str(vs.vehicle), ()), self.config.reorder_window)
         for v, p in last_plans.items():
             self.last_plan[v] = Plan.from_dict(p)
         for vs in self.vehicles.values():
@@ -399,6 +402,35 @@ class Recovery:
         elif link == "rebooted":
             vs.link, vs.phase, vs.target, vs.plan_time = Link.REBOOTED, Phase.OUT, None, None
             vs.left_as, vs.own_change = None, None
+
+    def _restore_takeover(self, vs: VehicleState, ev: JournalEvent, samples: deque) -> None:
+        """A journaled takeover of ``vs`` (:meth:`VehicleControl._operator_takeover`): its
+        operator's again, taken at the vehicle clock s the event says (``since``), awaiting the
+        step's bearing when it had arrived (``arrived``), and its telemetry samples of then
+        (``samples``) added to ``samples``, the journal's, which a late bearing is placed
+        between: a bearing of the step delivered after the restart then completes it, or not,
+        as it would live. A journal of a version before these fields has none: the vehicle is
+        its operator's, and no bearing completes the step it was on (as before). A field that
+        cannot be read is left out, counted (``restore.takeover_refused``) and said."""
+        p = ev.payload
+        since, arrived, taken = p.get("since"), p.get("arrived"), p.get("samples", [])
+        try:
+            since = None if since is None else _clock_seconds(since)
+            arrived = None if arrived is None else _clock_seconds(arrived)
+            if arrived is not None and (since is None or arrived > since + 1e-6):
+                raise ValueError(f"arrived {arrived} after it was taken ({since})")
+            if not isinstance(taken, list):
+                raise ValueError(f"samples {taken!r}")
+            taken = [_sample(s) for s in taken]
+        except (TypeError, ValueError) as exc:
+            self.counters["restore.takeover_refused"] += 1
+            log.warning("journal event %d: vehicle %d's takeover restored without when it was taken (%s): no bearing "
+                        "completes the step it was on", ev.seq, vs.vehicle, exc)
+            since, arrived, taken = None, None, []
+        vs.taken_over(p.get("reason", ""), since)
+        samples.extend(taken)
+        if arrived is not None:
+            vs.restore_arrival(arrived, self.clock())
 
     def _restore_origin(self, ev: JournalEvent) -> None:
         """A journaled world-frame origin (:meth:`VehicleControl._on_origin`): the world
@@ -463,18 +495,33 @@ class Recovery:
             log.info("restore: recomputed %d plan(s) of the last update", len(plans))
 
 
-def restart_anchors(vs: VehicleState, plan_samples, window: float) -> tuple:
+def _clock_seconds(value: Any) -> float:
+    """A journaled vehicle clock time, s (ValueError or TypeError if it is none)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{value!r} is no time in s")
+    return float(value)
+
+
+def _sample(value: Any) -> tuple[float, float, float]:
+    """A journaled telemetry sample [t s, x m, y m] (ValueError or TypeError if it is none)."""
+    if not isinstance(value, list) or len(value) != 3:
+        raise ValueError(f"{value!r} is no sample [t, x, y]")
+    t, x, y = (_clock_seconds(c) for c in value)
+    return (t, x, y)
+
+
+def restart_anchors(vs: VehicleState, samples, window: float) -> tuple:
     """Where the journal has ``vs`` over the reorder window (``window`` s before its newest
     bearing, and the last position before that), oldest first: its poses (time, believed
-    x, y) and the telemetry samples its updates were planned from (``plan_samples``, (t, x,
-    y, ...)). A late bearing after a restart (its publisher's re-delivery) falls between two
+    x, y) and the telemetry samples journaled (``samples``, (t, x, y, ...): those its updates
+    were planned from, those of a takeover). A late bearing after a restart (its publisher's re-delivery) falls between two
     of them as between two telemetry samples; without them the pose nearest it was taken
     for where it was. () for a vehicle without a pose."""
     if vs.belief is None:
         return ()
     kept = len(vs.pose_beliefs)
     known = [(float(t), *xy) for t, xy in zip(vs.pose_times[len(vs.pose_times) - kept:], vs.pose_beliefs)]
-    known += [tuple(float(c) for c in s[:3]) for s in plan_samples]
+    known += [tuple(float(c) for c in s[:3]) for s in samples]
     known = sorted(set(known))
     horizon = vs.last_bearing_time - window
     first = 0

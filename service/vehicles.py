@@ -225,8 +225,9 @@ class VehicleState:
     phase: Phase = Phase.IDLE
     control: Control = Control.SERVICE
     control_reason: str = ""
-    #: vehicle clock s of its newest sample when its operator took it (None: the service's, or
-    #: taken before a restart): a bearing taken by then can still complete the service's step
+    #: vehicle clock s of its newest sample when its operator took it (journaled with the takeover,
+    #: restored by a restart; None: the service's, or taken in an older version's journal without
+    #: it): a bearing taken by then can still complete the service's step
     operator_since: float | None = None
     hb_wall: float | None = None     # clock s the worker took its autopilot's last heartbeat
     #: clock s that heartbeat arrived (the transport's stamp; when it was taken where nothing stamps it)
@@ -449,6 +450,37 @@ class VehicleState:
         self.operator_since = None
         if self.phase in (Phase.MOVING, Phase.AWAITING_BEARING):
             self.phase, self.target, self.plan_time, self.arrival_time = Phase.IDLE, None, None, None
+
+    def taken_over(self, reason: str, since: float | None) -> None:
+        """Its operator took it (live, or read back from the journal): ``since``, vehicle clock s
+        it was taken at (:attr:`operator_since`; None: not known)."""
+        self.control, self.control_reason, self.operator_since = Control.OPERATOR, reason, since
+
+    def takeover_fact(self, since: float) -> dict[str, Any]:
+        """What a takeover's journal event keeps of the step it cuts short, for a restart to be
+        where the live service is (:meth:`restore_arrival`): ``since`` (vehicle clock s it was
+        taken at, when known), ``arrived`` (vehicle clock s of its arrival at the service's
+        target, when it awaited the step's bearing) and ``samples``, the telemetry samples
+        [t s, x, y] no pose or update of the journal holds, that a bearing taken by then is
+        placed from: the one the arrival was seen at and the newest."""
+        fact: dict[str, Any] = {} if not math.isfinite(since) else {"since": since}
+        samples = [self.telemetry[-1]] if self.telemetry else []
+        if self.phase == Phase.AWAITING_BEARING and self.arrival_time is not None:
+            fact["arrived"] = self.arrival_time
+            first = next((s for s in self.telemetry if s[0] >= self.arrival_time - 1e-6), None)
+            if first is not None and first is not samples[0]:
+                samples.insert(0, first)
+        if samples:
+            fact["samples"] = [[float(c) for c in s[:3]] for s in samples]
+        return fact
+
+    def restore_arrival(self, arrived: float, now: float) -> None:
+        """A journaled takeover says it had arrived at its restored target, at vehicle clock s
+        ``arrived``: it awaits the step's bearing again, as the live service's vehicle does
+        (a bearing taken by :attr:`operator_since` completes the step, :meth:`completes_step`)."""
+        if self.phase == Phase.MOVING and self.target is not None:
+            self.phase, self.arrival_time, self.arrival_wall, self.plan_time = \
+                Phase.AWAITING_BEARING, arrived, now, None
 
     def completes_step(self, t: float) -> bool:
         """A bearing taken at vehicle time ``t`` s completes its step: it arrived and awaits
@@ -1615,11 +1647,11 @@ class VehicleControl:
         if vs.control == Control.OPERATOR:
             vs.report_gate, vs.ack_unexplained = None, None   # an operator's: nothing to wait for
             return
-        self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason},
-                            vehicle=vs.vehicle)
+        since = vs.newest_time if since is None else since
+        self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason,
+                                        **vs.takeover_fact(since)}, vehicle=vs.vehicle)
         vs.report_gate, vs.ack_unexplained = None, None
-        vs.control, vs.control_reason = Control.OPERATOR, reason
-        vs.operator_since = vs.newest_time if since is None else since
+        vs.taken_over(reason, since)
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
         self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "
