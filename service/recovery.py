@@ -514,9 +514,9 @@ def restart_anchors(vs: VehicleState, samples, window: float) -> tuple:
     """Where the journal has ``vs`` over the reorder window (``window`` s before its newest
     bearing, and the last position before that), oldest first: its poses (time, believed
     x, y) and the telemetry samples journaled (``samples``, (t, x, y, ...): those its updates
-    were planned from, those of a takeover). A late bearing after a restart (its publisher's re-delivery) falls between two
-    of them as between two telemetry samples; without them the pose nearest it was taken
-    for where it was. () for a vehicle without a pose."""
+    were planned from, those of a takeover). A late bearing after a restart (its publisher's
+    re-delivery) falls between two of them as between two telemetry samples; without them
+    the pose nearest it was taken for where it was. () for a vehicle without a pose."""
     if vs.belief is None:
         return ()
     kept = len(vs.pose_beliefs)

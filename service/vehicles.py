@@ -35,7 +35,9 @@ armed) seen when the service's link to the vehicle comes back (its heartbeat was
 the service restarted): the failsafe was then most likely the service's own link's. Across
 a restart the same rule holds: what the service left each vehicle in (ready, its own
 change, a reboot) is journaled as a ``control`` event with a ``link`` field, and the first
-heartbeat after the restart is judged against it (:attr:`VehicleState.left_as`). A vehicle
+heartbeat after the restart is judged against it (:attr:`VehicleState.left_as`); a takeover
+is journaled with when it was taken and the step's arrival (:meth:`VehicleState.takeover_fact`),
+so a vehicle its operator had is restored on the same step, as live. A vehicle
 armed in another mode than GUIDED when first heard, with no such journaled state, is its
 operator's too. A mode or arming
 change the service commanded itself (HOLD at a stop, a hold for want of bearings) is

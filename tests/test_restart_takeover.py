@@ -227,3 +227,29 @@ def test_an_unreadable_takeover_fact_is_counted_and_the_vehicle_stays_its_operat
             again.journal.close()
     finally:
         live.journal.close()
+
+
+def test_without_the_takeovers_samples_the_steps_bearing_would_be_placed_off_where_it_was(tmp_path):
+    """The journal has no pose nor update at the arrival: only the takeover's samples say where
+    the vehicle was when it took the step's bearing. Without them (the arrival and takeover
+    time kept) the bearing, delivered after the restart, still completes the step but falls
+    between the journal's pose of the previous step and the first live sample, and is placed
+    with its sigma raised for that gap; with them, where the vehicle was, at its own sigma,
+    as live."""
+    live, arrived = _at_target_and_taken(tmp_path)
+    try:
+        again = _killed_copy(live, tmp_path, strip=("samples",))
+        try:
+            for rig in (live, again):
+                _heard(rig, 1, MANUAL, True, seconds=1.0)
+                rig.core.handle_bearing_payload(1, _bearing(live, arrived, live.core.vehicles[1].belief_at(arrived)),
+                                                rig.now)
+                rig.core.tick(rig.now)
+            placed, off = _last_bearing(live), _last_bearing(again)
+            assert placed["completes_step"] and off["completes_step"]
+            assert "placement" not in placed and off["placement"] > again.core._tolerance(), off
+            assert off["sigma"] > placed["sigma"], (off, placed)
+        finally:
+            again.journal.close()
+    finally:
+        live.journal.close()
