@@ -49,16 +49,20 @@ def _killed_copy(live: Rovers, tmp_path, strip: tuple[str, ...] = (), **changes)
     its control events' fields ``strip`` removed (a journal of an older version) and
     ``changes`` made to them; the vehicle's clock and place as live's."""
     (tmp_path / "killed").mkdir()
-    with sqlite3.connect(f"file:{live.config.journal}?mode=ro", uri=True) as a, \
-            sqlite3.connect(tmp_path / "killed" / "j.db") as b:
+    a = sqlite3.connect(f"file:{live.config.journal}?mode=ro", uri=True)
+    b = sqlite3.connect(tmp_path / "killed" / "j.db")
+    try:
         a.backup(b)
-        for seq, payload in b.execute("SELECT seq, payload FROM events WHERE kind='control'").fetchall():
-            p = json.loads(payload)
-            if p.get("control") != "paused-by-operator":
-                continue
-            p = {k: v for k, v in p.items() if k not in strip} | changes
-            b.execute("UPDATE events SET payload=? WHERE seq=?", (json.dumps(p), seq))
-    b.close()
+        with b:   # one transaction
+            for seq, payload in b.execute("SELECT seq, payload FROM events WHERE kind='control'").fetchall():
+                p = json.loads(payload)
+                if p.get("control") != "paused-by-operator":
+                    continue
+                p = {k: v for k, v in p.items() if k not in strip} | changes
+                b.execute("UPDATE events SET payload=? WHERE seq=?", (json.dumps(p), seq))
+    finally:
+        a.close()
+        b.close()
     again = Rovers(tmp_path / "killed", vehicles=(1,), heard=False)
     again.t_ms, again.pos, again.now = dict(live.t_ms), dict(live.pos), live.now
     return again
