@@ -257,3 +257,44 @@ def test_without_the_takeovers_samples_the_steps_bearing_would_be_placed_off_whe
             again.journal.close()
     finally:
         live.journal.close()
+
+
+@pytest.mark.parametrize("when,completes", [(0.25, False), (0.0, True)])
+def test_a_takeover_that_looked_like_a_boot_is_restored_at_its_heartbeat(tmp_path, when, completes):
+    """At the target, its heartbeat silent 2 s, then MANUAL disarmed (a boot's look), judged
+    its operator's once a sample in order shows its clock went on, 0.5 s later: taken at that
+    heartbeat (the journaled ``since``, not the sample that judged it). After a restart a
+    bearing 0.25 s after that heartbeat completes no step, the step's own (at the arrival)
+    does, as live."""
+    (tmp_path / "live").mkdir()
+    live = Rovers(tmp_path / "live", vehicles=(1,))
+    try:
+        for _ in range(4):
+            live.step(1)
+        vs = live.core.vehicles[1]
+        live.t_ms[1] += 100
+        live.now += 0.05
+        live.position(1)   # at the target
+        assert vs.phase == "awaiting-bearing"
+        at = live.t_ms[1] / 1000
+        live.now += 2.0
+        live.heartbeat(1, MANUAL, False)
+        live.t_ms[1] += 500
+        live.now += 0.5
+        live.position(1)   # its clock went on: its operator's, taken at the heartbeat
+        assert vs.control == "paused-by-operator" and vs.operator_since == at, (vs.control, vs.operator_since)
+        again = _killed_copy(live, tmp_path)
+        try:
+            assert again.core.vehicles[1].operator_since == at and again.core.vehicles[1].phase == "awaiting-bearing"
+            payload = _bearing(live, at + when, live.pos[1])
+            for rig in (live, again):
+                _heard(rig, 1, MANUAL, False, seconds=1.0)
+                rig.core.handle_bearing_payload(1, payload, rig.now)
+                rig.core.tick(rig.now)
+            assert _last_bearing(again) == _last_bearing(live)
+            assert _last_bearing(live)["completes_step"] is completes
+            assert _shown(again) == _shown(live)
+        finally:
+            again.journal.close()
+    finally:
+        live.journal.close()
