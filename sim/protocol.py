@@ -271,14 +271,21 @@ class Rover(RoverMotion):
     # --- driving ------------------------------------------------------------------------
 
     def _speed(self, kind: LegKind) -> float:
-        """m/s of a leg: WP_SPEED (0: CRUISE_SPEED) or DO_CHANGE_SPEED's; RTL_SPEED (0: that) home."""
-        cruise = self.params["CRUISE_SPEED"]
-        wp = self.params["WP_SPEED"] or cruise
-        if self.speed_override is not None:
-            wp = self.speed_override
+        """m/s of a leg: DO_CHANGE_SPEED's, else WP_SPEED (0: CRUISE_SPEED); home, RTL_SPEED
+        (0: WP_SPEED, 0: CRUISE_SPEED), as Rover's RTL enters with (ModeRTL::_enter)."""
+        wp = self.params["WP_SPEED"] or self.params["CRUISE_SPEED"]
         if kind is LegKind.RTL:
             return self.params["RTL_SPEED"] or wp
-        return wp
+        return wp if self.speed_override is None else self.speed_override
+
+    def _change_speed(self, speed: float) -> bool:
+        """DO_CHANGE_SPEED (m/s) for the mode it is in, until a mode is entered again (Rover's
+        modes start from the parameters' speed: AR_WPNav::init); False for none in (0, the
+        largest CRUISE_SPEED]."""
+        if not (math.isfinite(speed) and 0 < speed <= self.params.get("CRUISE_SPEED").maximum):
+            return False
+        self.speed_override = float(speed)
+        return True
 
     def _start_leg(self, target: np.ndarray, kind: LegKind) -> Leg:
         """A leg to ``target`` (m, believed frame) with the speed and the motion error of the parameters."""
@@ -329,12 +336,14 @@ class Rover(RoverMotion):
             return
         self._send(self._mav.mission_current_encode(self.mission_seq))
         item = items[self.mission_seq]
-        target = self.home.copy() if item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH \
-            else telemetry.north_east(*item.lat_lon, self.origin)
+        home = item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH
+        target = self.home.copy() if home else telemetry.north_east(*item.lat_lon, self.origin)
+        if home:   # Rover's AUTO enters RTL for it (ModeAuto::start_RTL): RTL's speed, the plan's gone
+            self.speed_override = None
         if float(np.max(np.abs(target))) > MAX_TARGET_M:   # no valid lat/lng: passed over
             self.mission_seq += 1
             self._fly_plan(wall)
-        elif self._start_leg(target, LegKind.AUTO).duration_us == 0:
+        elif self._start_leg(target, LegKind.RTL if home else LegKind.AUTO).duration_us == 0:
             self.finish_leg()
             self._arrived(wall)
 
@@ -349,9 +358,7 @@ class Rover(RoverMotion):
         if item.command in NAV_COMMANDS:
             return item.lat_lon is not None
         if item.command == M.MAV_CMD_DO_CHANGE_SPEED:
-            speed = item.params[1]
-            if math.isfinite(speed) and 0 < speed <= self.params.get("CRUISE_SPEED").maximum:
-                self.speed_override = float(speed)
+            self._change_speed(item.params[1])
         elif item.command in ROVER_UNSIMULATED:
             self.text(M.MAV_SEVERITY_WARNING, f"SITL: cmd #{item.command} not simulated, skipped")
         elif item.command not in ROVER_DO_COMMANDS:
@@ -387,6 +394,7 @@ class Rover(RoverMotion):
         self._stop()
         self.mode = mode
         self.guided_target = None
+        self.speed_override = None   # each of Rover's modes starts from the parameters' speed
         if mode in (Mode.RTL, Mode.SMART_RTL):  # SMART_RTL has no recorded path here: straight home like RTL
             self._start_leg(self.home.copy(), LegKind.RTL)
         self.text(M.MAV_SEVERITY_INFO, f"Mode {name}" + ("" if reason == "GCS" else f" ({reason})"))
@@ -525,11 +533,7 @@ class Rover(RoverMotion):
                 return
             result = M.MAV_RESULT_UNSUPPORTED
         elif command == M.MAV_CMD_DO_CHANGE_SPEED:
-            if math.isfinite(p[1]) and 0 < p[1] <= self.params.get("CRUISE_SPEED").maximum:
-                self.speed_override = float(p[1])
-                result = M.MAV_RESULT_ACCEPTED
-            else:
-                result = M.MAV_RESULT_FAILED
+            result = M.MAV_RESULT_ACCEPTED if self._change_speed(p[1]) else M.MAV_RESULT_FAILED
         elif command in (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             msg_id = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION if command != M.MAV_CMD_REQUEST_MESSAGE else int(p[0]) \
                 if math.isfinite(p[0]) else -1

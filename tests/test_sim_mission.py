@@ -280,3 +280,54 @@ def test_auto_runs_or_skips_the_other_items_as_rovers_auto_does():
     texts = [t.text if isinstance(t.text, str) else t.text.decode("latin-1") for t in wire.of("STATUSTEXT")]
     assert "Skipping invalid cmd #22" in texts and "SITL: cmd #19 not simulated, skipped" in texts, texts
     assert texts[-1] == "Mission Complete", texts
+
+
+
+def test_a_plans_speed_is_its_own_rtl_drives_at_rtl_speed_and_a_mode_change_resets_it():
+    """As Rover does: DO_CHANGE_SPEED sets the speed of the mode it runs in; its
+    NAV_RETURN_TO_LAUNCH enters RTL (ModeAuto::start_RTL), which drives at RTL_SPEED (0:
+    WP_SPEED, 0: CRUISE_SPEED), not at the plan's speed; and every mode's entry starts from
+    the parameters' speed again (AR_WPNav::init), so a plan's speed does not follow the rover
+    into the GUIDED the service drives it in next."""
+    gcs = _station()
+
+    def flying() -> Rover:   # AUTO on a plan: home, the plan's speed, a waypoint, home again
+        rover = Rover(PAPER, seed=1)
+        rover.transports.append(_Wire())
+        rover.start(0.0)
+        wp = latlon(np.array(WAYPOINTS[0]), rover.origin)
+
+        def item(seq, command, params=(0, 0, 0, 0), at=(0.0, 0.0)):
+            return gcs.mission_item_int_encode(1, 1, seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command, 0, 1, *params,
+                                               round(at[0] * 1e7), round(at[1] * 1e7), 0.0, M.MAV_MISSION_TYPE_MISSION)
+
+        plan = [item(0, M.MAV_CMD_NAV_WAYPOINT, at=wp), item(1, M.MAV_CMD_DO_CHANGE_SPEED, (1, 0.3 * cruise, -1, 0)),
+                item(2, M.MAV_CMD_NAV_WAYPOINT, at=wp), item(3, M.MAV_CMD_NAV_RETURN_TO_LAUNCH)]
+        _give(rover, gcs, gcs.mission_count_encode(1, 1, len(plan), M.MAV_MISSION_TYPE_MISSION), 1.0)
+        for k, msg in enumerate(plan):
+            _give(rover, gcs, msg, 1.1 + 0.01 * k)
+        assert len(rover.mission.items) == 4
+        assert rover.set_mode(AUTO) and rover.arm(True)
+        assert rover.leg.duration_us == pytest.approx(1e6 * out / (0.3 * cruise), rel=0.05)   # the plan's speed
+        return rover
+
+    cruise = Rover(PAPER, seed=1).params["CRUISE_SPEED"]
+    out = math.dist(PAPER.start, WAYPOINTS[0])
+    rover = flying()
+    for _ in range(100_000):
+        if rover.mission_seq == 3:
+            break
+        rover.advance(10_000, 40.0)
+    assert rover.busy, "the RTL item is driven"
+    home = math.dist(rover.leg.belief_start, rover.home)
+    assert home == pytest.approx(out, rel=0.05)
+    assert rover.leg.duration_us == pytest.approx(1e6 * home / cruise, rel=0.05)   # RTL_SPEED 0 -> WP 0 -> cruise
+    # taken out of AUTO on the way out, the rover's next GUIDED leg is at the parameters' speed
+    rover = flying()
+    rover.advance(100_000, 40.0)
+    assert rover.set_mode(GUIDED)
+    target = np.array(WAYPOINTS[1])
+    _give(rover, gcs, gcs.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                                                 target[0], target[1], 0, 0, 0, 0, 0, 0, 0, 0, 0), 41.0)
+    assert rover.busy
+    assert rover.leg.duration_us == pytest.approx(1e6 * math.dist(rover.belief, target) / cruise, rel=0.05)
