@@ -100,6 +100,9 @@ class DataStream:
 
 
 Command = SetMode | Arm | GoTo | RequestMessage | MessageInterval | DataStream
+#: the commands the autopilot answers with a COMMAND_ACK (sent as COMMAND_LONG); a target
+#: (SET_POSITION_TARGET) and REQUEST_DATA_STREAM are never acked
+ACKED_COMMANDS = (SetMode, Arm, RequestMessage, MessageInterval)
 
 _TARGET = M.MAVLink_set_position_target_local_ned_message
 #: the attributes pymavlink's constructor gives every GoTo's message (frame, type mask,

@@ -440,18 +440,15 @@ class Service:
         """Vehicles MAVLink 2 signing keeps apart from the service, and why, while their frames
         show it (within SIGNING_WINDOW s): frames refused for a signature that does not verify
         (another key) or for none (the vehicle does not sign) while the vehicle is not heard;
-        or, the service without ``signing_key``, frames the vehicle signs while no command it
-        acks (mode, arm, requests) has been answered: an autopilot that signs drops unsigned
-        commands, so the vehicle is heard and never moves."""
+        or, the service without ``signing_key``, frames the vehicle signs while none of the
+        last commands it acks (mode, arm, requests) the service sent it has been answered (the
+        vehicle's own count, ``commands_unanswered``: another vehicle's answers are not its
+        own): an autopilot that signs drops unsigned commands, so the vehicle is heard and
+        never moves."""
         now = time.monotonic()
         out: dict[int, str] = {}
         state = self.snapshot()
         vehicles = state.get("vehicles", {})
-        # commands the vehicle acks (targets are not acked), and the acks the service got
-        counters = state.get("counters", {})
-        asked = sum(counters.get(f"command.{c}", 0) for c in ("set_mode", "arm", "request_origin",
-                                                                "set_message_interval"))
-        acked = counters.get("mavlink.COMMAND_ACK", 0) - counters.get("mavlink.ack_for_other", 0)
         for v, link in list(self.links.items()):
             stats = link.stats
             signed = 0 if self.config.signing_key else link.mav.signing.sig_count
@@ -471,9 +468,10 @@ class Service:
             elif counts[1] and unheard:
                 out[v] = (f"vehicle {v}: {counts[1]} of its frames refused as unsigned: the vehicle does not sign "
                           "(set up signing on it with the service's key, or run the service without signing_key)")
-            elif counts[2] and asked >= SIGNING_UNANSWERED and not acked:
+            elif counts[2] and vehicles.get(v, {}).get("commands_unanswered", 0) >= SIGNING_UNANSWERED:
+                asked = vehicles[v]["commands_unanswered"]
                 out[v] = (f"vehicle {v}: it signs its frames (MAVLink 2 signing), the service has no signing_key "
-                          f"and none of its {asked} commands was acknowledged: an autopilot that signs drops "
+                          f"and none of its last {asked} commands was acknowledged: an autopilot that signs drops "
                           "unsigned commands; give the service the vehicle's key (signing_key)")
         return out
 

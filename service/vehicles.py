@@ -269,6 +269,9 @@ class VehicleState:
     last_command_wall: float = -math.inf
     #: GUIDED / arm commands sent since the vehicle was last ready (health: NOT_READY_COMMANDS)
     configure_commands: int = 0
+    #: commands it acks (autopilot.ACKED_COMMANDS: mode, arm, requests) the service sent since
+    #: it last acked one of the service's: an autopilot that signs drops unsigned ones unanswered
+    commands_unanswered: int = 0
     status_text: str = ""   # the autopilot's latest STATUSTEXT (at most 50 characters)
     telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
     #: (t s, x, y) where the vehicle was before its first live telemetry sample, just after a
@@ -656,7 +659,8 @@ class VehicleState:
             "origin": None if self.origin is None else list(self.origin),
             "other_systems": sorted(self.other_systems), "other_components": sorted(self.other_components),
             "other_autopilots": sorted(self.other_autopilots), "not_rover": self.not_rover,
-            "configure_commands": self.configure_commands, "moves_without_bearing": self.blind_moves,
+            "configure_commands": self.configure_commands, "commands_unanswered": self.commands_unanswered,
+            "moves_without_bearing": self.blind_moves,
             "status_text": self.status_text,
         }
 
@@ -675,6 +679,8 @@ class VehicleControl:
 
     def _send_command(self, vs: VehicleState, cmd: autopilot.Command) -> None:
         """Send ``cmd`` to the vehicle's autopilot (system ``vs.vehicle``, ``autopilot_component``)."""
+        if isinstance(cmd, autopilot.ACKED_COMMANDS):
+            vs.commands_unanswered += 1
         self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd, self.config.autopilot_component))
 
     def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False,
@@ -739,6 +745,8 @@ class VehicleControl:
         elif isinstance(tm, GlobalOrigin):
             self._on_origin(vs, tm)
         elif isinstance(tm, CommandAck):
+            if not tm.for_other_than(self.config.system_id):
+                vs.commands_unanswered = 0   # it answers the service's commands (whatever it answered)
             if tm.for_other_than(self.config.system_id):
                 # another ground station's command, answered on a link the service hears
                 self.counters["mavlink.ack_for_other"] += 1

@@ -254,3 +254,37 @@ def test_a_takeover_reason_names_modes_and_commands():
     assert autopilot.command_name(60_000) == "command 60000"
     assert autopilot.mode_name(11) == "RTL (11)" and autopilot.mode_name(12) == "SMART_RTL (12)"
     assert autopilot.mode_name(99) == "mode 99"
+
+
+def test_a_fleets_signing_vehicle_is_named_beside_one_that_answers(tmp_path):
+    """Two real SITL rovers over real Zenoh, a service without a signing_key: vehicle 1 does
+    not sign and answers its commands (it becomes ready and moves); vehicle 2 signs, so it
+    drops the service's unsigned GUIDED and arm. Vehicle 2's trouble is its own to name:
+    vehicle 1's answers are not vehicle 2's."""
+    from test_service import Mission
+    from robustloc.bridges.signing import SigningConfig, generate_key_file
+    from robustloc.service.daemon import SIGNING_UNANSWERED, Service
+    from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+    key = generate_key_file(str(tmp_path / "rover2.key"))
+    m = Mission(tmp_path, steps=30, vehicles=(1, 2), command_retry=0.2)
+    signed = SitlVehicle(m.sims[1].scenario, SitlConfig(vehicle=2, seed=4, lockstep=True), session=m.pair.b,
+                         signing=SigningConfig(key_file=key, timestamp_file=str(tmp_path / "rover2.ts")))
+    m.sims[1] = signed
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            m.start_sims()
+            two = svc.core.vehicles[2]
+            assert wait_until(lambda: svc.core.vehicles[1].steps >= 1, 60), svc.core.state()["vehicles"]
+            assert wait_until(lambda: two.configure_commands >= SIGNING_UNANSWERED + 1, 30), two.to_dict(0, None)
+            seen = []
+            assert wait_until(lambda: seen.append(svc.signing_problems()) or 2 in seen[-1], 15), seen[-1:]
+            problems = seen[-1]
+            health = svc.health()
+        m.stop_sims()
+    finally:
+        m.close()
+    assert 1 not in problems, problems
+    assert problems[2].startswith("vehicle 2: it signs its frames (MAVLink 2 signing), the service has no "
+                                  "signing_key"), problems
+    assert problems[2] in health["reasons"], health
