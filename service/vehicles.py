@@ -349,6 +349,10 @@ class VehicleState:
     report_gate: float | None = None
     #: clock s the newest message of its autopilot the service took arrived (the transport's stamp)
     arrived_last: float = -math.inf
+    #: s: the longest its autopilot was quiet (no message of it arrived) since its last
+    #: heartbeat, to the message being taken: a silence of every message, not one heartbeat
+    #: lost beside its telemetry, may be a boot
+    quiet_longest: float = 0.0
     #: clock s the vehicle's latest reported destination (POSITION_TARGET_*) arrived, None: none
     #: since the service heard it (its SRn_EXT_STAT may be 0); against :attr:`back_wall`
     report_wall: float | None = None
@@ -717,6 +721,7 @@ class VehicleControl:
                 return
             vs.not_rover = None
         vs.catching_up = late
+        vs.quiet_longest = max(vs.quiet_longest, arrived - vs.arrived_last)
         vs.arrived_last = max(vs.arrived_last, arrived)
         if late:
             self.counters["mavlink.late"] += 1
@@ -1030,7 +1035,8 @@ class VehicleControl:
         are the confirmation: a message seen at the rate since its request is settled without
         its answer (a lost ack). Without either, the request goes again every
         ``command_retry`` s, at most RATE_REQUESTS times. After a silence of the vehicle (a
-        boot, :meth:`VehicleState.rates_afresh`) every rate is measured and asked again."""
+        boot: every message of it, not one heartbeat lost beside its telemetry,
+        :meth:`VehicleState.rates_afresh`) every rate is measured and asked again."""
         rate = self.config.telemetry_rate_hz
         if rate <= 0:
             return
@@ -1119,8 +1125,11 @@ class VehicleControl:
         # an autopilot is silent while it boots: only a heartbeat that arrived after a silence
         # can be its first (not one that came in its steady rhythm while the worker was stuck)
         silent = vs.hb_heard is None or arrived - vs.hb_heard > BOOT_SILENCE
-        if silent and vs.hb_heard is not None and (vs.rate_settled or vs.rate_pending is not None):
-            # maybe its boot: a rebooted ArduPilot is at its SRn_ rates again
+        quiet, vs.quiet_longest = vs.quiet_longest, 0.0
+        if silent and vs.hb_heard is not None and quiet > BOOT_SILENCE \
+                and (vs.rate_settled or vs.rate_pending is not None):
+            # maybe its boot (all of it silent, not a heartbeat lost beside its telemetry): a
+            # rebooted ArduPilot is at its SRn_ rates again
             vs.rates_afresh()
             self.counters["vehicle.telemetry_rate_recheck"] += 1
         vs.hb_wall, vs.hb_heard = now, arrived

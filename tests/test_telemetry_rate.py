@@ -433,3 +433,31 @@ def test_the_sitl_takes_an_interval_as_ardupilot_does(asked, interval):
     assert streams.set_interval(POS, asked) == M.MAV_RESULT_ACCEPTED
     assert streams.intervals["LOCAL_POSITION_NED"] == interval
     assert streams.set_interval(M.MAVLINK_MSG_ID_STATUSTEXT, 100_000) == M.MAV_RESULT_FAILED
+
+
+def test_a_lost_heartbeat_while_its_telemetry_goes_on_is_no_silence_its_rates_stand(tmp_path):
+    """One heartbeat lost on the radio (2 s between two, past BOOT_SILENCE) while the
+    vehicle's positions and ATTITUDE came all along: no boot (an autopilot is silent while it
+    boots, every message of it), so what was settled stands: no recheck, nothing asked again
+    (a rate a station set back since is not fought over). A silence of every message is
+    still one (test_after_a_silence_its_rates_are_measured_and_asked_again)."""
+    rig = _slow(tmp_path)
+    try:
+        rig.ack(M.MAV_RESULT_ACCEPTED)
+        rig.second()
+        rig.ack(M.MAV_RESULT_ACCEPTED)
+        for _ in range(3):
+            rig.second()
+        assert rig.asked_for() == [POS, ATT]
+        # a second whose heartbeat was lost: its position and ATTITUDE came
+        rig.t_ms[1] += 1000
+        rig.now += 1.0
+        rig.position(1)
+        rig.msg(1, rig.mav[1].attitude_encode(rig.t_ms[1], 0, 0, 0.5, 0, 0, 0))
+        rig.core.tick(rig.now)
+        for _ in range(2 * RATE_SAMPLES):
+            rig.second()
+        assert rig.core.counters["vehicle.telemetry_rate_recheck"] == 0
+        assert rig.asked_for() == [POS, ATT]
+    finally:
+        rig.journal.close()
