@@ -339,18 +339,23 @@ def test_an_unanswered_request_goes_a_few_times_then_no_more(tmp_path):
         rig.journal.close()
 
 
+def _both_answered(rig: SlowRover) -> None:
+    """Each slow message asked for in turn and acked: both settled."""
+    rig.ack(M.MAV_RESULT_ACCEPTED)
+    rig.second()
+    rig.ack(M.MAV_RESULT_ACCEPTED)
+    for _ in range(3):
+        rig.second()
+    assert rig.asked_for() == [POS, ATT]
+
+
 def test_after_a_silence_its_rates_are_measured_and_asked_again(tmp_path):
     """A vehicle silent for longer than a boot takes (a reboot whose clock did not show it:
     it came back past its old newest sample) is at its SRn_ rates again: once its fresh
     samples show 1 Hz, the rates are asked again, each once."""
     rig = _slow(tmp_path)
     try:
-        rig.ack(M.MAV_RESULT_ACCEPTED)
-        rig.second()
-        rig.ack(M.MAV_RESULT_ACCEPTED)
-        for _ in range(3):
-            rig.second()
-        assert rig.asked_for() == [POS, ATT]
+        _both_answered(rig)
         rig.now += 5.0                # silent for 5 s
         rig.t_ms[1] += 20_000         # its new clock past the old one
         rig.second()
@@ -443,12 +448,7 @@ def test_a_lost_heartbeat_while_its_telemetry_goes_on_is_no_silence_its_rates_st
     still one (test_after_a_silence_its_rates_are_measured_and_asked_again)."""
     rig = _slow(tmp_path)
     try:
-        rig.ack(M.MAV_RESULT_ACCEPTED)
-        rig.second()
-        rig.ack(M.MAV_RESULT_ACCEPTED)
-        for _ in range(3):
-            rig.second()
-        assert rig.asked_for() == [POS, ATT]
+        _both_answered(rig)
         # a second whose heartbeat was lost: its position and ATTITUDE came
         rig.t_ms[1] += 1000
         rig.now += 1.0
