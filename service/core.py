@@ -499,12 +499,14 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                  rng: np.random.Generator | None = None, survive: bool = False) -> tuple[Decision, str]:
         """:meth:`plan`'s decision (graphs.policy.Decision, with the planner's scored grid)
         and its label (the criterion used or the fallback's mode). ``survive`` (the mission's
-        own plans, :meth:`_choose`): an error of the planner's not the project's own (numpy's
-        LinAlgError, a bug) gives the documented fallback heading instead
-        (graphs.policy.planner_error_decision, label ``planner-error``), counted
-        (``plan.failed``), logged with its traceback (at most once per
-        PLAN_FAILED_LOG_INTERVAL) and a health reason until a plan of the vehicle works again.
-        A trial plan (a config change's) lets it through, to be refused."""
+        own plans, :meth:`_choose`): an error the planner raised, the project's own (its input
+        checks naming a numeric failure: a covariance no longer finite or symmetric) as any
+        other (numpy's LinAlgError, a bug), gives the documented fallback heading instead, as
+        the comparison takes both (graphs.policy.planner_error_decision, label
+        ``planner-error``), counted (``plan.failed``), logged with its traceback (at most once
+        per PLAN_FAILED_LOG_INTERVAL) and a health reason until a plan of the vehicle works
+        again: the update's other plans are sent and journaled. A trial plan (a config
+        change's) lets it through, to be refused."""
         c = config or self.config
         rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
         # other vehicles' pending moves: their targets, measured there as predicted (not one an
@@ -520,8 +522,6 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                                         moved=self._moved_since_pose(vs))
         try:
             dec = next_heading(know, rule, self._rule_rng if rng is None else rng)
-        except RobustlocError:
-            raise
         except Exception as exc:  # noqa: BLE001 - a long-running service outlives one plan's failure
             if not survive:
                 raise

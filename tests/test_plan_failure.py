@@ -130,3 +130,58 @@ def test_compare_run_records_a_planner_error_as_its_crash_and_the_others_go_on(m
     lines = exception_lines(results)
     assert lines == ["paper-2016, uncertainty-d: 1 of 3 runs raised and drove on blind, e.g. run 1, "
                      "step 4, vehicle 1: planner LinAlgError: Singular matrix"]
+
+
+def test_a_fleets_plan_that_raises_the_projects_own_error_sends_the_fallback_and_loses_no_other_plan(
+        tmp_path, monkeypatch):
+    """Vehicles 1 and 2 planned on one update; vehicle 2's plan raises one of the project's own
+    errors (a numeric failure the planner's input checks name: a covariance that is no longer
+    finite or symmetric), as the comparison takes it (sim.compare_run, ``planner_errors``):
+    vehicle 2 is sent the fallback heading, counted and named, and vehicle 1's target is sent
+    and journaled on that update like any other (before, the error left the update with
+    vehicle 1 moving to a target never sent nor journaled, and vehicle 2 never planned)."""
+    from test_faults_reboot import Rovers
+
+    from robustloc.bridges.messages import Bearing
+    from robustloc.errors import InputError
+
+    rig = Rovers(tmp_path, vehicles=(1, 2))
+    real = service_core.next_heading
+    failing = {"on": False}
+
+    def planner(know, rule, rng=None):   # vehicle 2 starts at x = 0.2, vehicle 1 at 0.1
+        if failing["on"] and know.current[0] > 0.15:
+            raise InputError("PlannerState.joint_cov must be finite")
+        return real(know, rule, rng)
+
+    monkeypatch.setattr(service_core, "next_heading", planner)
+    try:
+        for _ in range(5):
+            rig.step(1)
+            rig.step(2)
+        failing["on"] = True
+        rig.journal.flush_deferred()
+        sent, plans = len(rig.out.sent), rig.journal.count("plan")
+        for v in (1, 2):   # both at their targets, both bearings in one update
+            rig.t_ms[v] += 100
+            rig.position(v)
+        rig.now += 0.05
+        rig.core.tick(rig.now)
+        for v in (1, 2):
+            x, y = rig.pos[v]
+            rig.core.handle_bearing_payload(v, Bearing(vehicle=v, time=rig.t_ms[v] / 1000, azimuth=math.atan2(1 - y, -x),
+                                                       frame="world", sigma=0.1).to_bytes(), rig.now)
+        rig.core.tick(rig.now)
+        rig.journal.flush_deferred()   # the update's plans, deferred into the next transaction
+        targets = {v: m for v, m in rig.out.sent[sent:] if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"}
+        assert set(targets) == {1, 2}, rig.out.sent[sent:]
+        assert rig.core.counters["plan.failed"] == 1 and set(rig.core.plan_failed) == {2}
+        new = [e.payload for e in rig.journal.events(("plan",))][plans:]
+        assert sorted((p["vehicle"], p["criterion"] == "planner-error") for p in new) == [(1, False), (2, True)]
+        two = rig.core.vehicles[2]
+        assert two.phase == "moving" and targets[2].x == pytest.approx(two.target[0])
+        health = rig.core.health(True)
+        assert "vehicle 2: its latest plan failed (InputError: PlannerState.joint_cov must be finite): the " \
+               "fallback heading was sent" in health["reasons"], health["reasons"]
+    finally:
+        rig.journal.close()
