@@ -272,6 +272,9 @@ class VehicleState:
     last_command_wall: float = -math.inf
     #: GUIDED / arm commands sent since the vehicle was last ready (health: NOT_READY_COMMANDS)
     configure_commands: int = 0
+    #: commands it acks (autopilot.ACKED_COMMANDS: mode, arm, requests) the service sent since
+    #: it last acked one of the service's: an autopilot that signs drops unsigned ones unanswered
+    commands_unanswered: int = 0
     status_text: str = ""   # the autopilot's latest STATUSTEXT (at most 50 characters)
     telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
     #: (t s, x, y) where the vehicle was before its first live telemetry sample, just after a
@@ -349,6 +352,10 @@ class VehicleState:
     report_gate: float | None = None
     #: clock s the newest message of its autopilot the service took arrived (the transport's stamp)
     arrived_last: float = -math.inf
+    #: s: the longest its autopilot was quiet (no message of it arrived) since its last
+    #: heartbeat, to the message being taken: a silence of every message, not one heartbeat
+    #: lost beside its telemetry, may be a boot
+    quiet_longest: float = 0.0
     #: clock s the vehicle's latest reported destination (POSITION_TARGET_*) arrived, None: none
     #: since the service heard it (its SRn_EXT_STAT may be 0); against :attr:`back_wall`
     report_wall: float | None = None
@@ -690,7 +697,8 @@ class VehicleState:
             "origin": None if self.origin is None else list(self.origin),
             "other_systems": sorted(self.other_systems), "other_components": sorted(self.other_components),
             "other_autopilots": sorted(self.other_autopilots), "not_rover": self.not_rover,
-            "configure_commands": self.configure_commands, "moves_without_bearing": self.blind_moves,
+            "configure_commands": self.configure_commands, "commands_unanswered": self.commands_unanswered,
+            "moves_without_bearing": self.blind_moves,
             "status_text": self.status_text,
         }
 
@@ -709,6 +717,8 @@ class VehicleControl:
 
     def _send_command(self, vs: VehicleState, cmd: autopilot.Command) -> None:
         """Send ``cmd`` to the vehicle's autopilot (system ``vs.vehicle``, ``autopilot_component``)."""
+        if isinstance(cmd, autopilot.ACKED_COMMANDS):
+            vs.commands_unanswered += 1
         self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd, self.config.autopilot_component))
 
     def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False,
@@ -745,6 +755,7 @@ class VehicleControl:
                 return
             vs.not_rover = None
         vs.catching_up = late
+        vs.quiet_longest = max(vs.quiet_longest, arrived - vs.arrived_last)
         vs.arrived_last = max(vs.arrived_last, arrived)
         if late:
             self.counters["mavlink.late"] += 1
@@ -773,6 +784,8 @@ class VehicleControl:
         elif isinstance(tm, GlobalOrigin):
             self._on_origin(vs, tm)
         elif isinstance(tm, CommandAck):
+            if not tm.for_other_than(self.config.system_id):
+                vs.commands_unanswered = 0   # it answers the service's commands (whatever it answered)
             if tm.for_other_than(self.config.system_id):
                 # another ground station's command, answered on a link the service hears
                 self.counters["mavlink.ack_for_other"] += 1
@@ -1056,7 +1069,8 @@ class VehicleControl:
         are the confirmation: a message seen at the rate since its request is settled without
         its answer (a lost ack). Without either, the request goes again every
         ``command_retry`` s, at most RATE_REQUESTS times. After a silence of the vehicle (a
-        boot, :meth:`VehicleState.rates_afresh`) every rate is measured and asked again."""
+        boot: every message of it, not one heartbeat lost beside its telemetry,
+        :meth:`VehicleState.rates_afresh`) every rate is measured and asked again."""
         rate = self.config.telemetry_rate_hz
         if rate <= 0:
             return
@@ -1145,8 +1159,11 @@ class VehicleControl:
         # an autopilot is silent while it boots: only a heartbeat that arrived after a silence
         # can be its first (not one that came in its steady rhythm while the worker was stuck)
         silent = vs.hb_heard is None or arrived - vs.hb_heard > BOOT_SILENCE
-        if silent and vs.hb_heard is not None and (vs.rate_settled or vs.rate_pending is not None):
-            # maybe its boot: a rebooted ArduPilot is at its SRn_ rates again
+        quiet, vs.quiet_longest = vs.quiet_longest, 0.0
+        if silent and vs.hb_heard is not None and quiet > BOOT_SILENCE \
+                and (vs.rate_settled or vs.rate_pending is not None):
+            # maybe its boot (all of it silent, not a heartbeat lost beside its telemetry): a
+            # rebooted ArduPilot is at its SRn_ rates again
             vs.rates_afresh()
             self.counters["vehicle.telemetry_rate_recheck"] += 1
         vs.hb_wall, vs.hb_heard = now, arrived
