@@ -87,9 +87,11 @@ def _drive_off(rig: Rovers) -> None:
 
 def _shown(rig: Rovers) -> dict:
     """What the service shows of vehicle 1 (service/state's entry, mission and health), all
-    but the ages and what the restart's own link set-up changes."""
+    but the ages and what the restart's own link set-up changes (the commands this process sent
+    and how many its vehicle left unanswered)."""
     core, vs = rig.core, rig.core.vehicles[1]
-    entry = {k: v for k, v in core.state()["vehicles"][1].items() if k not in ("heartbeat_age", "configure_commands")}
+    entry = {k: v for k, v in core.state()["vehicles"][1].items() if k not in ("heartbeat_age", "configure_commands",
+                                                                              "commands_unanswered")}
     health = core.health(worker_alive=True)
     return {"entry": entry, "mission": core.mission_status(), "operator_since": vs.operator_since,
             "arrival_time": vs.arrival_time, "bearings_used": vs.bearings_used,
