@@ -551,3 +551,42 @@ def test_a_parked_vehicle_streaming_bearings_keeps_the_fleet_consistent():
     assert 1.0 <= np.mean(nees) <= 4.0, np.round(nees, 2)
     alone = _with_a_parked_vehicle(7, 80, moving=False)
     assert not alone.observable and "one position" in alone.reason
+
+
+def _straight_past(offset, seed, steps=60, along=0.3, config=None):
+    """A robot driven straight along +x from the origin (commanded odometry, paper noise:
+    0.01 m steps, bearings uniform in +-10 deg) past a source at (``along``, ``offset``) m:
+    it passes the source at step ``along`` / 0.01. Returns (source, estimator, last snapshot)."""
+    rng = np.random.default_rng(seed)
+    src, u = np.array([along, offset]), np.zeros(2)
+    est = E.GraphEstimator(config)
+    est.add_vehicle(1, (0.0, 0.0, 0.0))
+    for k in range(steps + 1):
+        if k:
+            r, at = MotionNoise().sample(rng, 0.0, 0.01)
+            u = motion_step(u, at, r)
+            est.add_odometry(1, np.array([0.01, 0.0]), 0.0)
+        est.add_bearing(1, wrap_angle(azimuth(src, u) + rng.uniform(-math.radians(10), math.radians(10))))
+        snap = est.update()
+    return src, est, snap
+
+
+def test_a_straight_path_a_fifth_of_a_step_from_the_source_stays_consistent():
+    """The near side of the limit in docs/science.md (a path through the source): with the
+    source 2 mm (a fifth of a step) off a straight path, the bearings swing through 180 deg
+    in a few steps and the graph stays consistent (mean NEES over 24 runs in [1, 4], 2 ideal,
+    its std 2/sqrt(24) = 0.41; measured 1.96) and at the batch optimum of its own records in
+    the runs checked against it (within 0.05 batch sigmas; measured 4e-4). On the path itself
+    (offset 0) the same runs give a mean NEES of 3000: the floor that section describes."""
+    nees, gaps = [], []
+    for seed in range(24):
+        src, est, snap = _straight_past(0.002, 100 + seed)
+        assert snap.observable, snap.reason
+        e = snap.source - src
+        nees.append(float(e @ np.linalg.solve(snap.source_cov, e)))
+        if seed % 6 == 0:
+            ref = batch_optimum(est)
+            d = snap.source - ref.source
+            gaps.append(math.sqrt(float(d @ np.linalg.solve(ref.source_cov, d))))
+    assert 1.0 <= np.mean(nees) <= 4.0, np.round(nees, 2)
+    assert max(gaps) < 0.05, np.round(gaps, 4)
