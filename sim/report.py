@@ -51,6 +51,7 @@ from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
 from robustloc.sim.stats import (MIN_CI_RUNS, chi2_even_quantile, holm, mean_ci, min_runs_for_significance,
                                  nees_test, median_ci, min_runs_for_quantile_ends, paired_comparison, quantile_ci, steps_to_accuracy,
                                  verdict, worst_case_percentile)
+from robustloc.sim.scenarios import scenario_toml
 from robustloc.sim.strategies import family
 
 CHI2_2_95 = chi2_even_quantile(0.95, 2)   # 95 % quantile of chi^2 with 2 dof, 5.99
@@ -224,6 +225,8 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         "plan_kernel": kernel_loaded(),
         "model_floors": list(floors),
         "bearing_noise": scn.bearing_noise, "crlb_kind": bound_kind(scn.bearing_noise),
+        # every key of the problem run, as a scenario file writes them (sim.scenarios.scenario_toml)
+        "scenario_keys": scn.file_keys(config.steps),
         # why this geometry cannot be flown over MAVLink (demo, sim, serve refuse it), or None
         "mavlink_problem": dataclasses.replace(scn, steps=config.steps).mavlink_problem(),
         "load_average_1min_at_end": round(os.getloadavg()[0], 2),
@@ -833,6 +836,11 @@ def markdown(summary: dict, command: str) -> str:
                "model. Where odometry dominates, only the second is the estimator's bound. RMSE/√tr is over the "
                "runs whose source is observable at the last step (before, the estimate is a placeholder): "
                "*(n of N)* after a ratio says how many runs it used when not all of them."), ""]
+    if summary.get("scenario_keys"):
+        lines += ["## The scenario", "",
+                  ("Every key of the problem these runs drove, as a scenario file (`robustloc compare --scenario "
+                   "FILE.toml` with this text in FILE.toml runs it again; summary.json's `scenario_keys`):"), "",
+                   "```toml", scenario_toml(summary["scenario_keys"]).rstrip("\n"), "```", ""]
     return "\n".join(lines)
 
 

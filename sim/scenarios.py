@@ -59,6 +59,7 @@ and ``robustloc compare --grid`` run the same scenarios.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from dataclasses import dataclass, fields, replace
@@ -240,6 +241,19 @@ class Scenario(MissionModel):
         if problem is not None:
             raise ConfigError(f"scenario {self.name!r} cannot be flown over MAVLink: {problem}")
 
+    def file_keys(self, steps: int | None = None) -> dict:
+        """Every key of the scenario as a scenario file writes it (pairs as lists, each more
+        vehicle a table), the run length ``steps`` if given: what :func:`scenario_toml`
+        writes and :func:`load_scenario` reads back into this scenario, so a comparison's
+        summary.json records the problem it ran, not only the file's name."""
+        truth = {"name": self.name, "source": list(self.source), "start": list(self.start),
+                 "start_heading_deg": self.start_heading_deg, "compass_bias_deg": self.compass_bias_deg,
+                 "steps": self.steps if steps is None else int(steps)}
+        mission = {f.name: getattr(self, f.name) for f in fields(MissionModel) if f.name != "name"}
+        vehicles = [{"start": list(v.start), "start_heading_deg": v.start_heading_deg,
+                     "compass_bias_deg": v.compass_bias_deg} for v in self.vehicles]
+        return truth | mission | ({"vehicles": vehicles} if vehicles else {})
+
     @property
     def source_array(self) -> np.ndarray:
         return np.array(self.source, dtype=float)
@@ -247,6 +261,21 @@ class Scenario(MissionModel):
     @property
     def start_array(self) -> np.ndarray:
         return np.array(self.start, dtype=float)
+
+
+def _toml_value(v) -> str:
+    """A TOML value of a scenario key: JSON's strings, numbers and arrays are TOML's too; a
+    vehicle's table inline."""
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, list) and v and isinstance(v[0], dict):
+        return "[\n" + "".join(f"  {_toml_value(x)},\n" for x in v) + "]"
+    return json.dumps(v)
+
+
+def scenario_toml(keys: dict) -> str:
+    """:meth:`Scenario.file_keys` (or summary.json's ``scenario_keys``) as a scenario file's text."""
+    return "".join(f"{k} = {_toml_value(v)}\n" for k, v in keys.items())
 
 
 def _with_truth(mission: MissionModel, **truth) -> Scenario:
