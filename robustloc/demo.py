@@ -49,7 +49,7 @@ from robustloc.service.daemon import Service
 from robustloc.service.foxglove import FAN_CANDIDATES, FoxgloveView, add_foxglove_arguments, covariance_ellipse, view_from_args
 from robustloc.service.foxglove import subscribe as subscribe_view
 from robustloc.service.journal import check_creatable_dir, make_dir
-from robustloc.sim.plots import map_axes, save_figure
+from robustloc.sim.plots import map_axes, save_figure, stamp
 from robustloc.sim.report import metre_decimals
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
@@ -237,11 +237,25 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                         estimate_reason=str(est.get("reason") or ""),
                         initial_range=scenario.initial_range)
     (opts.out / "result.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
-    plot_trajectory(result, est.get("source_cov"), opts.out / "trajectory.png", scenario)
+    plot_trajectory(result, est.get("source_cov"), opts.out / "trajectory.png", scenario, demo_command(opts))
     return result
 
 
-def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
+def demo_command(opts: DemoOptions) -> str:
+    """The command the figure names: this process's own when it is ``robustloc demo``, else
+    the demo command that runs ``opts``."""
+    if sys.argv[1:2] == ["demo"]:
+        return "robustloc demo " + " ".join(sys.argv[2:])
+    return (f"robustloc demo --scenario {opts.scenario} --criterion {opts.criterion} --steps {opts.steps} "
+            f"--seed {opts.seed} --out {opts.out}")
+
+
+#: the paths' colours: matplotlib's cycle without the estimate's (C2), the source's red (C3)
+#: and the odometry belief's grey (C7), so a fleet's third or fourth path is never read as either
+PATH_COLOURS = tuple(f"C{i}" for i in (0, 1, 4, 5, 6, 8, 9))
+
+
+def plot_trajectory(result: DemoResult, cov, path: Path, scenario, command: str | None = None) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -256,7 +270,7 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
         name = "" if len(ids) == 1 else f" {v}"
         if pts:
             a = np.asarray(pts)
-            ax.plot(a[:, 1], a[:, 0], "-", color=f"C{i % 10}", lw=1.5, label=f"true path{name}")
+            ax.plot(a[:, 1], a[:, 0], "-", color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.5, label=f"true path{name}")
         if bel:
             b = np.asarray(bel)
             ax.plot(b[:, 1], b[:, 0], "--", color="C7", lw=1.0, label="odometry belief" if i == 0 else None)
@@ -278,7 +292,8 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
     ax.set_title(f"robustloc demo: {scenario.name}, {result.criterion}, {steps}, error {err}")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    stamp(fig, command or "robustloc demo")
     save_figure(fig, path)
 
 

@@ -101,3 +101,36 @@ def test_the_demo_table_prints_a_millimetre_geometry_in_its_significant_digits()
                        sigma_axes=None, wall_s=1.9, criterion="posterior-d", journal="j.db", bearings=121,
                        initial_range=1.0)
     assert "(0.0180, 0.9913) m" in paper.table() and "0.0199 m" in paper.table()
+
+
+def test_a_fleets_paths_take_no_colour_of_the_estimate_source_or_belief_and_the_figure_names_its_command(
+        tmp_path, monkeypatch):
+    """Four vehicles: the third's path was drawn in the estimate's and its ellipse's green (C2),
+    the fourth's in a red (C3) beside the source's; every path now has its own colour, none of
+    the estimate's, the ellipse's, the belief's or the source's, and the figure names the
+    command that drew it and the date, as the comparison's do."""
+    import matplotlib
+    from matplotlib.colors import same_color
+
+    import robustloc.demo as demo
+
+    path = _scenario_file(tmp_path, 'name = "four"\nsource = [3.0, 1.0]\nvehicles = [{start = [0.0, 1.0]}, '
+                                    '{start = [1.0, 0.0]}, {start = [1.0, 1.0]}]\n')
+    scenario = load_scenario(path)
+    truth = [{"vehicle": v, "x": x + 0.01 * k, "y": y, "believed": [x + 0.01 * k, y]}
+             for v, (x, y) in enumerate(scenario.starts.tolist(), start=1) for k in range(3)]
+    result = demo.DemoResult(completed=True, steps=8, estimate=(2.9, 1.1), source=scenario.source, error=0.14,
+                             sigma_axes=(0.1, 0.05), wall_s=1.0, criterion="posterior-d", journal="j.db",
+                             bearings=8, truth=truth, observable=True, initial_range=scenario.initial_range)
+    figures = []
+    monkeypatch.setattr(demo, "save_figure", lambda fig, where: figures.append(fig))
+    command = f"robustloc demo --scenario {path} --steps 2"
+    demo.plot_trajectory(result, [[0.01, 0.0], [0.0, 0.0025]], tmp_path / "t.png", scenario, command)
+    (fig,) = figures
+    lines = {ln.get_label(): ln.get_color() for ln in fig.axes[0].get_lines()}
+    paths = [lines[f"true path {v}"] for v in range(1, 5)]
+    assert len({matplotlib.colors.to_hex(c) for c in paths}) == 4
+    others = [lines["estimate"], lines["3-sigma ellipse"], lines["odometry belief"], lines["true source"]]
+    assert not any(same_color(p, o) for p in paths for o in others)
+    assert any(command in t.get_text() for t in fig.texts)
+    matplotlib.pyplot.close(fig)
