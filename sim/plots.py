@@ -297,6 +297,12 @@ def paired_figure(config, summary, command=None, quantity: str = "ratio"):
                 ax.annotate(f"{text} →" if right else f"← {text}", (np.clip(m, lo_lim, hi_lim), y),
                             xytext=(-9 if right else 9, 0), textcoords="offset points", ha="right" if right else "left",
                             va="center", fontsize=7, color=c)
+            else:                               # the median on the axis, an end of its CI off it: that end's value
+                for end, right in ((lo, False), (hi, True)):
+                    if end is not None and not lo_lim <= end <= hi_lim:
+                        ax.annotate(f"{end:.3g} →" if right else f"← {end:.3g}", (lo_lim if not right else hi_lim, y),
+                                    xytext=(-2 if right else 2, 2), textcoords="offset points",
+                                    ha="right" if right else "left", va="bottom", fontsize=7, color=c)
     ax.axvline(1.0, color="black", lw=0.9)
     ax.set_xscale("log")
     ax.set_xlim(lo_lim, hi_lim)

@@ -775,6 +775,32 @@ def test_a_paired_ratio_off_the_figures_axis_is_written_with_its_interval():
         plt.close(fig)
 
 
+def test_an_end_of_a_paired_ratios_interval_off_the_figures_axis_is_written_at_the_edge():
+    """A fleet's adaptive-d at 0.245 [0.090, 0.321] (its median on the axis, which stops at
+    0.2): the interval was cut at 0.2 with nothing said, as if 0.2 were its end; the end off
+    the axis is now written at the edge, "← 0.09", and so is one past the axis's 3 on the right."""
+    import matplotlib.pyplot as plt
+
+    from robustloc.sim.compare import CompareConfig
+    from robustloc.sim.plots import paired_figure
+
+    summary = _summary(ratio=0.5)
+    paired = summary["strategies"]["uncertainty-d"]["paired"]
+    paired["3"].update(median_ratio=0.245, median_ratio_ci=[0.09, 0.321])
+    paired["2"].update(median_ratio=2.2, median_ratio_ci=[1.1, 4.5])
+    config = CompareConfig(scenario=load_scenario("paper-2016"), strategies=("identification-d", "uncertainty-d"),
+                           runs=60, steps=120)
+    fig = paired_figure(config, summary)
+    try:
+        ax = fig.axes[0]
+        assert ax.get_xlim() == pytest.approx((0.2, 3.0))
+        texts = [t.get_text() for t in ax.texts]
+        assert "← 0.09" in texts and "4.5 →" in texts, texts
+        assert not any(t.startswith("← 0.245") or t.startswith("2.2") for t in texts)   # medians on the axis
+    finally:
+        plt.close(fig)
+
+
 def test_a_mean_error_over_fewer_runs_than_the_median_says_how_many(tmp_path):
     """A run without an estimate ranks as the worst in the median and is left out of the mean:
     summary.md printed that mean as if over every run."""
