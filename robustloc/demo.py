@@ -96,6 +96,7 @@ class DemoResult:
     observable: bool = False
     estimate_reason: str = ""   # why the source is not observable (the estimator's reason), or ""
     initial_range: float = 0.0  # m, the vehicles' mean start range: the decimals of the table's metres
+    vehicle_steps: dict = field(default_factory=dict)   # vehicle id -> its steps (a fleet's: steps is their sum)
 
     def to_json(self) -> dict[str, Any]:
         return {"steps": self.steps, "error": self.error, "criterion": self.criterion, "wall_s": self.wall_s,
@@ -112,13 +113,22 @@ class DemoResult:
         rows = [("estimate", est), ("true source", f"({self.source[0]:.{nd}f}, {self.source[1]:.{nd}f}) m"),
                 ("error", "-" if self.error is None else f"{self.error:.{nd}f} m"),
                 ("observable", "yes" if self.observable else f"no: {self.estimate_reason or 'no estimate'}"),
-                ("covariance ellipse (1 sigma)", axes), ("steps", str(self.steps)),
+                ("covariance ellipse (1 sigma)", axes), ("steps", self._steps_text()),
                 ("bearings", str(self.bearings)), ("criterion", self.criterion),
                 ("wall time", f"{self.wall_s:.1f} s"),
                 ("mission", "completed" if self.completed else f"not completed: {self.reason}"),
                 ("journal", self.journal)]
         w = max(len(k) for k, _ in rows)
         return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+    def _steps_text(self) -> str:
+        """The steps row: a fleet's total and what each vehicle took (``--steps`` is per vehicle)."""
+        per = list(self.vehicle_steps.values())
+        if len(per) < 2:
+            return str(self.steps)
+        if len(set(per)) == 1:
+            return f"{self.steps} ({per[0]} a vehicle x {len(per)} vehicles)"
+        return f"{self.steps} (" + ", ".join(f"vehicle {v}: {n}" for v, n in self.vehicle_steps.items()) + ")"
 
 
 def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> DemoResult:
@@ -235,7 +245,9 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                                 if timed_out else mission.get("reason", "")),
                         truth=truth, observable=bool(est.get("observable")),
                         estimate_reason=str(est.get("reason") or ""),
-                        initial_range=scenario.initial_range)
+                        initial_range=scenario.initial_range,
+                        vehicle_steps={str(v): int(n) for v, n in sorted(mission.get("steps", {}).items(),
+                                                                          key=lambda vn: int(vn[0]))})
     (opts.out / "result.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
     plot_trajectory(result, est.get("source_cov"), opts.out / "trajectory.png", scenario, demo_command(opts))
     return result

@@ -46,6 +46,8 @@ def test_a_fleet_demo_runs_in_rounds_as_the_comparison(tmp_path):
     scenario = load_scenario(FLEET)
     ref = simulate_run(RunSpec(scenario, "posterior-d", "graph", 0, seed, steps))
     assert result.completed and result.steps == steps * scenario.n_vehicles
+    # --steps is per vehicle: the table's total says so
+    assert "\nsteps                         18 (6 a vehicle x 3 vehicles)\n" in result.table()
     last = dict(zip(COLUMNS, ref.rows[-1]))
     assert result.estimate == pytest.approx((last["est_x"], last["est_y"]), abs=1e-5)
 
@@ -134,3 +136,16 @@ def test_a_fleets_paths_take_no_colour_of_the_estimate_source_or_belief_and_the_
     assert not any(same_color(p, o) for p in paths for o in others)
     assert any(command in t.get_text() for t in fig.texts)
     matplotlib.pyplot.close(fig)
+
+
+def test_the_demo_tables_steps_name_each_vehicles_when_they_differ():
+    from robustloc.demo import DemoResult
+
+    def row(**kw):
+        r = DemoResult(completed=False, estimate=None, source=(0.0, 1.0), error=None, sigma_axes=None, wall_s=1.0,
+                       criterion="posterior-d", journal="j.db", bearings=3, **kw)
+        return next(ln for ln in r.table().splitlines() if ln.startswith("steps "))
+
+    assert row(steps=11, vehicle_steps={"1": 6, "2": 5}).endswith("  11 (vehicle 1: 6, vehicle 2: 5)")
+    assert row(steps=6, vehicle_steps={"1": 6}).endswith("  6")
+    assert row(steps=6).endswith("  6")
