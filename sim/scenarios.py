@@ -245,13 +245,17 @@ class Scenario(MissionModel):
         """Every key of the scenario as a scenario file writes it (pairs as lists, each more
         vehicle a table), the run length ``steps`` if given: what :func:`scenario_toml`
         writes and :func:`load_scenario` reads back into this scenario, so a comparison's
-        summary.json records the problem it ran, not only the file's name."""
+        summary.json records the problem it ran, not only the file's name. A compass bias
+        only where a compass has one (absent is none), so a problem without one never names it."""
+        def bias(b: float) -> dict:
+            return {"compass_bias_deg": b} if b else {}
+
         truth = {"name": self.name, "source": list(self.source), "start": list(self.start),
-                 "start_heading_deg": self.start_heading_deg, "compass_bias_deg": self.compass_bias_deg,
+                 "start_heading_deg": self.start_heading_deg, **bias(self.compass_bias_deg),
                  "steps": self.steps if steps is None else int(steps)}
         mission = {f.name: getattr(self, f.name) for f in fields(MissionModel) if f.name != "name"}
-        vehicles = [{"start": list(v.start), "start_heading_deg": v.start_heading_deg,
-                     "compass_bias_deg": v.compass_bias_deg} for v in self.vehicles]
+        vehicles = [{"start": list(v.start), "start_heading_deg": v.start_heading_deg, **bias(v.compass_bias_deg)}
+                    for v in self.vehicles]
         return truth | mission | ({"vehicles": vehicles} if vehicles else {})
 
     @property

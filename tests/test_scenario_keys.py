@@ -64,7 +64,8 @@ def test_the_summary_records_the_problem_and_its_text_reruns_the_same_runs(tmp_p
     summary = json.loads((tmp_path / "first" / "summary.json").read_text())
     keys = summary["scenario_keys"]
     assert keys["steps"] == 6 and keys["sensor_frame"] == "body" and len(keys["vehicles"]) == 2
-    assert keys["vehicles"][1] == {"start": [-1.0, 0.5], "start_heading_deg": 0.0, "compass_bias_deg": 0.0}
+    assert keys["compass_bias_deg"] == 1.5 and keys["vehicles"][0]["compass_bias_deg"] == -2.0
+    assert keys["vehicles"][1] == {"start": [-1.0, 0.5], "start_heading_deg": 0.0}   # no bias: none named
     md = (tmp_path / "first" / "summary.md").read_text()
     toml_text = md.split("## The scenario", 1)[1].split("```toml\n", 1)[1].split("```", 1)[0]
     assert toml_text == scenario_toml(keys)
