@@ -838,8 +838,8 @@ def markdown(summary: dict, command: str) -> str:
                "*(n of N)* after a ratio says how many runs it used when not all of them."), ""]
     if summary.get("scenario_keys"):
         lines += ["## The scenario", "",
-                  ("Every key of the problem these runs drove, as a scenario file (`robustloc compare --scenario "
-                   "FILE.toml` with this text in FILE.toml runs it again; summary.json's `scenario_keys`):"), "",
+                  ("Every key of the problem these runs drove, as a scenario file: this text in FILE.toml and the "
+                   "command above with `--scenario FILE.toml` run them again (summary.json's `scenario_keys`)."), "",
                    "```toml", scenario_toml(summary["scenario_keys"]).rstrip("\n"), "```", ""]
     return "\n".join(lines)
 
