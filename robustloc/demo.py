@@ -49,7 +49,7 @@ from robustloc.service.daemon import Service
 from robustloc.service.foxglove import FAN_CANDIDATES, FoxgloveView, add_foxglove_arguments, covariance_ellipse, view_from_args
 from robustloc.service.foxglove import subscribe as subscribe_view
 from robustloc.service.journal import check_creatable_dir, make_dir
-from robustloc.sim.plots import map_axes, save_figure
+from robustloc.sim.plots import map_axes, save_figure, stamp
 from robustloc.sim.report import metre_decimals
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
@@ -96,6 +96,7 @@ class DemoResult:
     observable: bool = False
     estimate_reason: str = ""   # why the source is not observable (the estimator's reason), or ""
     initial_range: float = 0.0  # m, the vehicles' mean start range: the decimals of the table's metres
+    vehicle_steps: dict = field(default_factory=dict)   # vehicle id -> its steps (a fleet's: steps is their sum)
 
     def to_json(self) -> dict[str, Any]:
         return {"steps": self.steps, "error": self.error, "criterion": self.criterion, "wall_s": self.wall_s,
@@ -112,13 +113,22 @@ class DemoResult:
         rows = [("estimate", est), ("true source", f"({self.source[0]:.{nd}f}, {self.source[1]:.{nd}f}) m"),
                 ("error", "-" if self.error is None else f"{self.error:.{nd}f} m"),
                 ("observable", "yes" if self.observable else f"no: {self.estimate_reason or 'no estimate'}"),
-                ("covariance ellipse (1 sigma)", axes), ("steps", str(self.steps)),
+                ("covariance ellipse (1 sigma)", axes), ("steps", self._steps_text()),
                 ("bearings", str(self.bearings)), ("criterion", self.criterion),
                 ("wall time", f"{self.wall_s:.1f} s"),
                 ("mission", "completed" if self.completed else f"not completed: {self.reason}"),
                 ("journal", self.journal)]
         w = max(len(k) for k, _ in rows)
         return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+    def _steps_text(self) -> str:
+        """The steps row: a fleet's total and what each vehicle took (``--steps`` is per vehicle)."""
+        per = list(self.vehicle_steps.values())
+        if len(per) < 2:
+            return str(self.steps)
+        if len(set(per)) == 1:
+            return f"{self.steps} ({per[0]} a vehicle x {len(per)} vehicles)"
+        return f"{self.steps} (" + ", ".join(f"vehicle {v}: {n}" for v, n in self.vehicle_steps.items()) + ")"
 
 
 def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> DemoResult:
@@ -235,13 +245,29 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
                                 if timed_out else mission.get("reason", "")),
                         truth=truth, observable=bool(est.get("observable")),
                         estimate_reason=str(est.get("reason") or ""),
-                        initial_range=scenario.initial_range)
+                        initial_range=scenario.initial_range,
+                        vehicle_steps={str(v): int(n) for v, n in sorted(mission.get("steps", {}).items(),
+                                                                          key=lambda vn: int(vn[0]))})
     (opts.out / "result.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
-    plot_trajectory(result, est.get("source_cov"), opts.out / "trajectory.png", scenario)
+    plot_trajectory(result, est.get("source_cov"), opts.out / "trajectory.png", scenario, demo_command(opts))
     return result
 
 
-def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
+def demo_command(opts: DemoOptions) -> str:
+    """The command the figure names: this process's own when it is ``robustloc demo``, else
+    the demo command that runs ``opts``."""
+    if sys.argv[1:2] == ["demo"]:
+        return "robustloc demo " + " ".join(sys.argv[2:])
+    return (f"robustloc demo --scenario {opts.scenario} --criterion {opts.criterion} --steps {opts.steps} "
+            f"--seed {opts.seed} --out {opts.out}")
+
+
+#: the paths' colours: matplotlib's cycle without the estimate's (C2), the source's red (C3)
+#: and the odometry belief's grey (C7), so a fleet's third or fourth path is never read as either
+PATH_COLOURS = tuple(f"C{i}" for i in (0, 1, 4, 5, 6, 8, 9))
+
+
+def plot_trajectory(result: DemoResult, cov, path: Path, scenario, command: str | None = None) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -256,7 +282,7 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
         name = "" if len(ids) == 1 else f" {v}"
         if pts:
             a = np.asarray(pts)
-            ax.plot(a[:, 1], a[:, 0], "-", color=f"C{i % 10}", lw=1.5, label=f"true path{name}")
+            ax.plot(a[:, 1], a[:, 0], "-", color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.5, label=f"true path{name}")
         if bel:
             b = np.asarray(bel)
             ax.plot(b[:, 1], b[:, 0], "--", color="C7", lw=1.0, label="odometry belief" if i == 0 else None)
@@ -278,7 +304,8 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario) -> None:
     ax.set_title(f"robustloc demo: {scenario.name}, {result.criterion}, {steps}, error {err}")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    stamp(fig, command or "robustloc demo")
     save_figure(fig, path)
 
 
