@@ -128,6 +128,16 @@ def frame_length(buf: bytes | bytearray | memoryview, offset: int = 0) -> int | 
     return HEADER_V1 + buf[offset + 1] + CRC_LEN
 
 
+def frame_msgid(buf: bytes | bytearray | memoryview) -> int | None:
+    """The message id in the header of the frame ``buf`` starts with (MAVLink 2 or 1),
+    read without decoding or checking it; None if ``buf`` starts with no complete header."""
+    if len(buf) >= HEADER_V2 and buf[0] == MAGIC_V2:
+        return buf[7] | buf[8] << 8 | buf[9] << 16
+    if len(buf) >= HEADER_V1 and buf[0] == MAGIC_V1:
+        return buf[5]
+    return None
+
+
 @dataclass(frozen=True)
 class Chunk:
     """One piece of input: a complete frame (``error`` None) or rejected bytes."""

@@ -9,8 +9,9 @@ survive the hop (as bluerobotics/mavlink-server's raw driver and zenoh-plugin-ma
 Zenoh calls a subscriber's callback on its receiving task, and every sample behind it on
 that link (a get, the vehicle's heartbeat) waits until it returns; past the lease, the link
 closes. So the link's Zenoh callbacks only copy a sample's bytes, with its arrival (monotonic
-s) and whether it came late, into the link's inbox (bounded, or unbounded with
-``inbox_size=0``); one worker thread per link decodes them in arrival order with the link's
+s) and whether it came late, into the link's inbox (bounded in frames, ``inbox_size``, and
+optionally in bytes, ``inbox_bytes``; a sample past a bound is refused at the door and
+counted); one worker thread per link decodes them in arrival order with the link's
 own pymavlink parser and hands each good message to the callbacks (on the worker thread:
 slow callbacks delay the link's messages, never Zenoh) and to the queue read by
 :meth:`MavlinkLink.recv`. Bad frames are counted in :attr:`MavlinkLink.stats` and dropped;
@@ -46,7 +47,7 @@ import zenoh.ext
 from robustloc.bridges import keys
 from robustloc.bridges.framing import (
     BAD_CRC, BAD_SIGNATURE, GARBAGE, TRUNCATED, UNKNOWN_ID, UNSIGNED_REJECTED,
-    decode_frame, frame_packers, load_dialect, new_mavlink, split_frames,
+    decode_frame, frame_msgid, frame_packers, load_dialect, new_mavlink, split_frames,
 )
 from robustloc.bridges.signing import LinkSigner, SigningConfig, verify_only
 from robustloc.errors import InputError, TransportError
@@ -75,6 +76,14 @@ LATE_FRAME = 0.25
 #: s wall of frames all later than that before their delay is the link's new least (a clock of
 #: the vehicle's host stepped): an outage's burst is delivered in well under that
 LATE_ACCEPT = 3.0
+#: bytes a sample is counted in the inbox beside its frame's: the (bytes, late, arrival, arrival
+#: wall, peer) tuple, the bytes object's header, the two arrival floats and the queue's slot
+#: (CPython 3, 64-bit)
+INBOX_OVERHEAD = 169
+#: messages of the vehicle that a byte-bounded inbox keeps past its bound, in a reserve of an
+#: eighth more (with every frame of another node on the link: a ground station's commands):
+#: what its state, its acks and an operator's changes are told by, never its streamed telemetry
+KEPT_WHEN_FULL = ("HEARTBEAT", "COMMAND_ACK", "MISSION_ACK", "STATUSTEXT", "GPS_GLOBAL_ORIGIN")
 
 
 class OutPublisher:
@@ -155,11 +164,14 @@ class MavlinkLink:
     source_system / source_component: ids put in frames this link sends.
     dialect: pymavlink v20 dialect name. signing: optional :class:`SigningConfig`.
     queue_size: bound of the recv queue, and of the inbound queue unless ``inbox_size`` is
-    given (0: unbounded, for a reader that must lose nothing; :attr:`backlog` says how deep it
-    got). recv_queue: keep good messages for
+    given (0: unbounded in frames; :attr:`backlog` says how deep it got). inbox_bytes: bound
+    of the inbound queue in bytes (each sample's plus INBOX_OVERHEAD; 0: none): past it a
+    sample is refused at the door, counted ``dropped`` and ``inbox_full`` (:attr:`inbox_full_at`
+    says when last), except the vehicle's KEPT_WHEN_FULL messages and another node's frames,
+    which have a reserve of ``inbox_bytes // 8`` more. recv_queue: keep good messages for
     :meth:`recv` (off for a link read only through callbacks, which then queues nothing).
-    Counters of loss: ``dropped`` (the inbound queue was full, or still held the sample when
-    the link closed: a sample never decoded),
+    Counters of loss: ``dropped`` (the inbound queue was full, ``inbox_full`` of them at its
+    byte bound, or still held the sample when the link closed: a sample never decoded),
     ``overflow`` (the recv queue was full: its oldest message, never read, was discarded)
     and, on the gcs side, ``missed`` (frames of the vehicle lost in transit that its cache
     no longer held).
@@ -169,7 +181,7 @@ class MavlinkLink:
     """
 
     COUNTERS = ("received", "sent", "sent_raw", BAD_CRC, BAD_SIGNATURE, UNSIGNED_REJECTED, UNKNOWN_ID,
-                TRUNCATED, GARBAGE, "dropped", "overflow", "missed", "callback_errors")
+                TRUNCATED, GARBAGE, "dropped", "inbox_full", "overflow", "missed", "callback_errors")
 
     def __init__(
         self,
@@ -186,6 +198,7 @@ class MavlinkLink:
         recv_queue: bool = True,
         inline: bool = False,
         inbox_size: int | None = None,
+        inbox_bytes: int = 0,
     ) -> None:
         if side not in SIDES:
             raise InputError(f"side must be one of {SIDES}, got {side!r}")
@@ -195,6 +208,8 @@ class MavlinkLink:
             inbox_size = queue_size
         if not isinstance(inbox_size, int) or isinstance(inbox_size, bool) or inbox_size < 0:
             raise InputError(f"inbox_size must be an integer >= 0 (0: unbounded), got {inbox_size!r}")
+        if not isinstance(inbox_bytes, int) or isinstance(inbox_bytes, bool) or inbox_bytes < 0:
+            raise InputError(f"inbox_bytes must be an integer >= 0 (0: no byte bound), got {inbox_bytes!r}")
         self.vehicle = keys.check_vehicle(vehicle)
         self.prefix = keys.check_prefix(prefix)
         self.side = side
@@ -218,10 +233,19 @@ class MavlinkLink:
         self._signing = signing
         self._ids = (source_system, source_component)
         self._session = session
-        self._taps: list[Callable[[bytes], None]] = []
-        #: (frame bytes, came late, arrival monotonic s, another node's frame) per sample
-        self._inbox: queue.Queue[tuple[bytes, bool, float, bool] | None] = queue.Queue(maxsize=inbox_size)
+        self._taps: list[Callable[[bytes, float | None], None]] = []
+        #: (frame bytes, came late, arrival monotonic s, arrival Unix s, another node's frame) per sample
+        self._inbox: queue.Queue[tuple[bytes, bool, float, float, bool] | None] = queue.Queue(maxsize=inbox_size)
         self._queued_max = 0
+        self.inbox_bytes = inbox_bytes
+        self._inbox_reserve = inbox_bytes // 8
+        self._kept_ids = frozenset(getattr(self.dialect, f"MAVLINK_MSG_ID_{name}") for name in KEPT_WHEN_FULL
+                                   if hasattr(self.dialect, f"MAVLINK_MSG_ID_{name}"))
+        self._queued_bytes = 0   # the inbox's samples, counted as INBOX_OVERHEAD + their bytes (under _bytes_lock)
+        self._queued_bytes_max = 0
+        self._bytes_lock = threading.Lock()
+        #: monotonic s a sample was last refused at the byte bound (None: never)
+        self.inbox_full_at: float | None = None
         self._messages: queue.Queue[Any] | None = queue.Queue(maxsize=queue_size) if recv_queue else None
         self._closed = threading.Event()
         self._matched = threading.Event()
@@ -230,6 +254,7 @@ class MavlinkLink:
         self._delay = FrameDelay()
         self._late = False
         self._arrived = time.monotonic()
+        self._arrived_wall = time.time()   # the same arrival, Unix s (the tlog's stamp)
         #: arrival (monotonic s) of the frame the link's thread is decoding or delivering, None between frames
         self._handling: float | None = None
 
@@ -293,8 +318,11 @@ class MavlinkLink:
 
     @property
     def backlog(self) -> dict[str, int]:
-        """Samples waiting in the inbound queue now (``queued``) and the most it held (``queued_max``)."""
-        return {"queued": self._inbox.qsize(), "queued_max": self._queued_max}
+        """Samples waiting in the inbound queue now (``queued``) and the most it held
+        (``queued_max``), and their bytes as its bound counts them (``queued_bytes``,
+        ``queued_bytes_max``)."""
+        return {"queued": self._inbox.qsize(), "queued_max": self._queued_max,
+                "queued_bytes": self._queued_bytes, "queued_bytes_max": self._queued_bytes_max}
 
     def undelivered_since(self) -> float | None:
         """When (monotonic s) the oldest frame not yet handed to the callbacks arrived: the
@@ -339,14 +367,14 @@ class MavlinkLink:
             raise TransportError(f"cannot listen to {self.tx_key}: {exc}") from exc
 
     def _on_peer_sample(self, sample: zenoh.Sample) -> None:
-        arrived = time.monotonic()
+        arrived, wall = time.monotonic(), time.time()
         if self._inline:
             with self._rx_lock:
                 if not self._closed.is_set():
-                    self._arrived = arrived
+                    self._arrived, self._arrived_wall = arrived, wall
                     self._handle_peer(sample.payload.to_bytes())
             return
-        self._to_inbox((sample.payload.to_bytes(), False, arrived, True))
+        self._to_inbox((sample.payload.to_bytes(), False, arrived, wall, True))
 
     def _handle_peer(self, data: bytes) -> None:
         chunks, _ = split_frames(data, final=True)
@@ -358,10 +386,12 @@ class MavlinkLink:
                 continue
             self._call(self._peer_callbacks, msg)
 
-    def add_frame_tap(self, fn: Callable[[bytes], None]) -> None:
-        """Call ``fn(frame)`` with every raw frame this link sends and every good frame it
-        receives, as on the wire (a tlog recorder); on the sending or receiving thread, so
-        ``fn`` must not block (TlogWriter.write only queues)."""
+    def add_frame_tap(self, fn: Callable[[bytes, float | None], None]) -> None:
+        """Call ``fn(frame, wall_time)`` with every raw frame this link sends (``wall_time``
+        None: now) and every good frame it receives, as on the wire (a tlog recorder), a
+        received one with its arrival (Unix s: when Zenoh delivered it, however long it then
+        waited in the inbox); on the sending or receiving thread, so ``fn`` must not block
+        (TlogWriter.write only queues)."""
         self._taps.append(fn)
 
     def remove_callback(self, fn: MessageCallback) -> None:
@@ -507,27 +537,49 @@ class MavlinkLink:
                        self.side, self.vehicle, miss.nb)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        arrived = time.monotonic()
+        arrived, wall = time.monotonic(), time.time()
         if self._inline:   # decode here and call back at once (callbacks must only hand off)
             with self._rx_lock:
                 if not self._closed.is_set():
-                    self._late, self._arrived = self._delay.late(_stamp(sample), time.time()), arrived
+                    self._late = self._delay.late(_stamp(sample), wall)
+                    self._arrived, self._arrived_wall = arrived, wall
                     self._handle(sample.payload.to_bytes())
             return
         # Zenoh thread: copy the bytes and return
-        self._to_inbox((sample.payload.to_bytes(), self._delay.late(_stamp(sample), time.time()), arrived, False))
+        self._to_inbox((sample.payload.to_bytes(), self._delay.late(_stamp(sample), wall), arrived, wall, False))
 
-    def _to_inbox(self, item: tuple[bytes, bool, float, bool]) -> None:
+    def _to_inbox(self, item: tuple[bytes, bool, float, float, bool]) -> None:
         """Queue a sample for the worker, never waiting (on Zenoh's thread). One that comes
         after close (a callback Zenoh was already running as its subscriber was undeclared)
-        is counted ``dropped``, not left in an inbox nobody reads."""
+        is counted ``dropped``, not left in an inbox nobody reads; so is one past a bound
+        (``inbox_full`` too at the byte bound, whose reserve keeps the frames that tell the
+        vehicle's state and an operator's commands: KEPT_WHEN_FULL)."""
         if self._closed.is_set():
             self._count("dropped")
             return
+        cost = INBOX_OVERHEAD + len(item[0]) if self.inbox_bytes else 0
+        if cost:
+            with self._bytes_lock:
+                room = self.inbox_bytes - self._queued_bytes
+                if cost > room and (item[4] or frame_msgid(item[0]) in self._kept_ids):
+                    room += self._inbox_reserve
+                if cost <= room:
+                    self._queued_bytes += cost
+                    self._queued_bytes_max = max(self._queued_bytes_max, self._queued_bytes)
+            if cost > room:
+                self._count("dropped")
+                self._count("inbox_full")
+                if self.inbox_full_at is None or item[2] - self.inbox_full_at > 10.0:
+                    logger.warning("MAVLink link %s for vehicle %d: its inbox holds %d bytes, the bound: "
+                                   "frames refused (%d so far)", self.side, self.vehicle, self._queued_bytes,
+                                   self._stats["inbox_full"])
+                self.inbox_full_at = item[2]
+                return
         try:
             self._inbox.put_nowait(item)
         except queue.Full:
             self._count("dropped")
+            self._unqueue(cost)
             return
         queued = self._inbox.qsize()
         if queued > self._queued_max:
@@ -542,11 +594,13 @@ class MavlinkLink:
                 item = ()
             if item is None:
                 return
+            if item:
+                self._unqueue(INBOX_OVERHEAD + len(item[0]) if self.inbox_bytes else 0)
             if item and self._closed.is_set():   # closed while it waited: not delivered
                 self._count("dropped")
                 return
             if item:
-                data, self._late, self._arrived, peer = item
+                data, self._late, self._arrived, self._arrived_wall, peer = item
                 self._handling = self._arrived
                 try:
                     self._handle_peer(data) if peer else self._handle(data)
@@ -556,7 +610,14 @@ class MavlinkLink:
                 with self._codec_lock:
                     self._signer.maybe_persist()
 
+    def _unqueue(self, cost: int) -> None:
+        """A sample of ``cost`` bytes (as the byte bound counts it) left the inbox."""
+        if cost:
+            with self._bytes_lock:
+                self._queued_bytes -= cost
+
     def _handle(self, data: bytes) -> None:
+        wall = self._arrived_wall   # the tap's stamp: the sample's arrival (Unix s)
         chunks, _ = split_frames(data, final=True)
         for chunk in chunks:
             if chunk.error is not None:
@@ -568,13 +629,13 @@ class MavlinkLink:
                 self._reject(error, chunk.data)
                 continue
             self._count("received")
-            self._tap(chunk.data)
+            self._tap(chunk.data, wall)
             self._deliver(msg)
 
-    def _tap(self, frame: bytes) -> None:
+    def _tap(self, frame: bytes, wall_time: float | None = None) -> None:
         for fn in self._taps:
             try:
-                fn(frame)
+                fn(frame, wall_time)
             except Exception:  # a recorder must not break the link
                 self._count("callback_errors")
                 logger.exception("MAVLink frame tap %r failed", fn)

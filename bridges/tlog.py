@@ -4,7 +4,11 @@
 A tlog is a sequence of records, each an 8-byte big-endian unsigned count of
 microseconds since the Unix epoch (wall clock, as MAVProxy stamps) followed by one raw
 MAVLink frame (CRC and signature as they were on the wire). Sent and received frames go
-into one file in the order they passed.
+into one file in the order they passed the link (a received frame once its link decoded
+it), each stamped with when it passed the wire: a sent one as it is sent, a received one
+with its arrival (``MavlinkLink.add_frame_tap``), so a frame that waited in its link's inbox
+keeps the time it came. Each direction's stamps are in order; a frame sent while received
+ones waited is written before them, with a later stamp.
 
     with TlogWriter("vehicle-1.tlog") as tlog:
         tlog.write(frame)
@@ -64,8 +68,8 @@ class TlogWriter:
         self._thread.start()
 
     def write(self, frame: bytes, wall_time: float | None = None) -> None:
-        """Queue one record: ``frame`` stamped ``wall_time`` (s since the epoch; now by
-        default). Never waits on the disk."""
+        """Queue one record: ``frame`` stamped ``wall_time`` (s since the epoch: when it
+        passed the wire; now by default). Never waits on the disk."""
         with self._cond:
             stamp = _STAMP.pack(int((time.time() if wall_time is None else wall_time) * 1e6))
             record = stamp + bytes(frame)

@@ -153,8 +153,15 @@ def test_service_heartbeats_and_receives_while_its_tlog_is_stalled(tmp_path):
         assert error is None
         if msg.get_type() == "STATUSTEXT":
             texts.append(int(msg.text.split()[1]))
-    stamps = [s for s, _f in records(bytes(data))]
-    assert stamps == sorted(stamps), "records in the order they passed"
+    kept = records(bytes(data))
+    stamps = [s for s, _f in kept]
+    # each direction's stamps in order: a received frame is stamped with its arrival, so one
+    # the service sent while received ones waited in the link's inbox is written before them
+    # with a later stamp
+    for system in (1, m.config.system_id):
+        mine = [s for s, f in kept if f[5] == system]
+        assert mine == sorted(mine), f"records of system {system} in the order they passed"
+    assert {f[5] for _s, f in kept} <= {1, m.config.system_id}
     assert texts == sorted(set(texts)) and 0 < len(texts) < len(frames)
     assert len(frames) - len(texts) <= tlog.dropped, "every frame not in the tlog is counted"
     assert tlog.frames == len(stamps)
@@ -171,3 +178,39 @@ def test_a_write_the_file_refuses_is_counted_and_the_writer_goes_on(tmp_path):
     tlog.write(frame)   # the thread is still there: the next frame is tried anew
     assert tlog.flush(10) and tlog.dropped == 11
     tlog.close()
+
+
+def test_a_received_frame_held_in_the_links_inbox_is_stamped_with_its_arrival(tmp_path):
+    """The link's thread held (a consumer on it) while a vehicle's frame arrives: the frame
+    waits in the inbox, is decoded 1.5 s later, and its tlog record carries when it came,
+    not when it was decoded."""
+    from test_link_backlog import SlowConsumer
+
+    m = Mission(tmp_path, steps=5)
+    tlogs = tmp_path / "tlogs"
+    vmav = new_mavlink(1, 1, DIALECT)
+    frames = [bytes(vmav.statustext_encode(6, f"held {i}".encode()).pack(vmav)) for i in range(2)]
+    out = m.pair.b.declare_publisher(keys.mavlink_out("robustloc", 1))
+    try:
+        with Service(m.config, session=m.pair.a, tlog_dir=tlogs) as svc:
+            link = svc.links[1]
+            consumer = SlowConsumer(link)
+            assert wait_until(lambda: out.matching_status.matching, 10)
+            consumer.stall()
+            out.put(frames[0])   # the thread is held on it
+            assert consumer.held.wait(10), "the link's thread never took a message"
+            before = time.time()
+            out.put(frames[1])   # waits in the inbox behind the held thread
+            assert wait_until(lambda: link.backlog["queued"] > 0, 10), link.backlog
+            after = time.time()
+            time.sleep(1.5)   # the hold under test: the frame stays undecoded this long
+            released = time.time()
+            consumer.resume()
+            assert wait_until(lambda: link.backlog["queued"] == 0, 10), link.backlog
+    finally:
+        out.undeclare()
+        m.close()
+    stamped = [s / 1e6 for s, f in records((tlogs / "vehicle-1.tlog").read_bytes()) if f == frames[1]]
+    assert len(stamped) == 1, stamped
+    assert before - 0.01 <= stamped[0] <= after + 0.01, (before, stamped[0], after)
+    assert released - stamped[0] > 1.4, (released, stamped[0])
