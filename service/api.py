@@ -481,3 +481,21 @@ def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
 
 #: one decoder made once for the config and mission requests
 _DECODE_REQUEST = json.JSONDecoder(parse_constant=_no_constant, object_pairs_hook=_no_duplicate_keys).decode
+
+#: mission commands that only make the service do less: the daemon's worker takes them at its
+#: next step, ahead of the inputs queued before them (Service._queue_request)
+URGENT_COMMANDS = frozenset({"stop", "pause"})
+
+
+def is_urgent(name: str, payload: bytes) -> bool:
+    """Whether a request with ``payload`` is a mission stop or pause (URGENT_COMMANDS),
+    read as :meth:`ServiceCore.request` reads it; anything else, a malformed request included
+    (the worker refuses it in its turn), is not."""
+    if name != "mission" or not payload or len(payload) > MAX_PAYLOAD:
+        return False
+    try:
+        request = _DECODE_REQUEST(payload.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return False
+    command = request.get("command") if isinstance(request, dict) else None
+    return isinstance(command, str) and command in URGENT_COMMANDS

@@ -4,10 +4,11 @@ Threads (STYLE §1: the only module with sessions, threads and an event loop):
 
 - Zenoh's callbacks never wait and never decode: each holds Zenoh's receiving task, and
   every sample behind it on its link, until it returns (past the lease the link closes).
-  A MAVLink sample's bytes and arrival go to its link's inbox (unbounded) and are decoded
-  on the link's thread, which hands the messages on to the worker's queue (and waits
-  there when it is full: push-back); bearings go through a Zenoh channel to a pump
-  thread; queries are answered at once or handed to the worker without waiting;
+  A MAVLink sample's bytes and arrival go to its link's inbox (bounded in bytes:
+  INBOX_BYTES) and are decoded on the link's thread, which hands the messages on to the
+  worker's queue (and waits there when it is full: push-back); bearings go through a Zenoh
+  channel to a pump thread; queries are answered at once or handed to the worker without
+  waiting, in a lane of their own (a stop or pause taken ahead of queued inputs);
 - one worker owns the core (graph, planner, journal) and drains the queue;
 - a heartbeat thread sends our HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER) at 1 Hz to every
   vehicle, only while the worker is alive (it refreshes a watchdog every loop).
@@ -51,7 +52,7 @@ from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import CLOSE_TIMEOUT, TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
 from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, TransportError
-from robustloc.service.api import health_now, read_only_refusal
+from robustloc.service.api import health_now, is_urgent, read_only_refusal
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.heap import pin_mmap_threshold
@@ -97,6 +98,19 @@ RIVAL_PROBE = 3.0
 #: s a request queued for the worker (a write, a mission status) waits before it is answered
 #: with an error instead (the worker stuck: a stalled journal write); the client waits 10 s
 QUERY_TIMEOUT = 5.0
+#: requests waiting for the worker at most (each also waits at most QUERY_TIMEOUT s); the last
+#: URGENT_RESERVE places are a stop's or a pause's only, so no flood of other requests holds one off
+MAX_REQUESTS = 256
+URGENT_RESERVE = 32
+#: what wakes the worker for a request (an input of no content: nothing handled, never counted)
+_WAKE = ("wake",)
+#: bytes of frames a vehicle's link may hold undecoded (MavlinkLink ``inbox_bytes``, counted as
+#: INBOX_OVERHEAD + each frame's): about 45 000 of a SITL's telemetry frames, 12 minutes of its
+#: 65 frames/s behind a stalled worker; past it the vehicle's telemetry is refused at the door
+#: (counted), its heartbeats, acks and status texts and other stations' frames kept an eighth more
+INBOX_BYTES = 8 << 20
+#: s health stays degraded after a link last refused a frame at its inbox's bound
+INBOX_WINDOW = 60.0
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
 #: what the service publishes; each key also answers a get with its latest sample(s)
 PUBLISHED = ("estimate", "plan", "diagnostics")
@@ -124,6 +138,7 @@ class InputQueue(queue.Queue):
         super().__init__(maxsize)
         self.max_bytes = int(max_bytes)
         self.bytes = 0
+        self.puts = 0   # inputs ever put: a request waits for the worker to have handled those before it
 
     @staticmethod
     def cost(item: tuple) -> int:
@@ -132,6 +147,7 @@ class InputQueue(queue.Queue):
     def _put(self, item: tuple) -> None:
         super()._put(item)
         self.bytes += self.cost(item)
+        self.puts += 1
 
     def _get(self) -> tuple:
         item = super()._get()
@@ -222,6 +238,14 @@ class Service:
         self._queries: dict[int, tuple[float, str, Any]] = {}
         self._queries_lock = threading.Lock()
         self._next_query = 0
+        #: the requests' lane, in arrival order: (inputs put before it, a stop or pause, name,
+        #: query, payload, id); the worker takes each once it has handled the inputs put before
+        #: it, and every one up to a stop or pause at its next step (:meth:`_take_requests`)
+        self._requests: collections.deque = collections.deque()
+        self._requests_lock = threading.Lock()
+        self._urgent = 0            # stops and pauses in the lane
+        self._inputs_handled = 0    # inputs the worker took off its queue and handled
+        self.requests_ahead = 0     # requests taken ahead of inputs put before them (with a stop or pause)
         self._queue: queue.Queue = InputQueue(MAX_QUEUE, MAX_QUEUE_BYTES)
         #: counts that came while the queue was full (:meth:`_enqueue_nowait`), for the worker
         self._counts: collections.deque = collections.deque()
@@ -275,12 +299,12 @@ class Service:
             if self.config.signing_key:
                 signing = SigningConfig(key_file=self.config.signing_key)
             for v in self.config.vehicles:
-                # decoded on the link's thread, never on Zenoh's; an unbounded inbox: Zenoh's
-                # callback never waits, and nothing it delivered is lost (the link's thread
-                # waits for room in the worker's queue instead: _enqueue)
+                # decoded on the link's thread, never on Zenoh's; an inbox bounded in bytes only:
+                # Zenoh's callback never waits, and what it delivered within the bound is never
+                # lost (the link's thread waits for room in the worker's queue instead: _enqueue)
                 link = MavlinkLink(self.session, v, side="gcs", prefix=p, source_system=self.config.system_id,
                                    source_component=self.config.component_id, signing=signing,
-                                   recv_queue=False, inbox_size=0)
+                                   recv_queue=False, inbox_size=0, inbox_bytes=INBOX_BYTES)
                 self.links[v] = link
                 link.add_callback(lambda msg, v=v: self._on_mavlink(v, msg))
                 # another ground station's commands on the same key: the operator takes over
@@ -415,7 +439,7 @@ class Service:
         others = self.other_services()
         problems = self.worker_problems() + [
             f"another service on prefix {self.config.prefix} (zenoh id {zid}): no command is sent until it goes"
-            for zid in others] + list(self.signing_problems().values())
+            for zid in others] + list(self.signing_problems().values()) + self.inbox_problems()
         now = core.clock()
         last = core.last_update_wall
         return health_now(health, problems, self.worker_alive(), now - core.started_wall,
@@ -435,6 +459,15 @@ class Service:
             out.append(f"the journal writer (pid {journal.writer_pid}) has not made a write durable "
                        f"for {waiting:.1f} s")
         return out
+
+    def inbox_problems(self) -> list[str]:
+        """The vehicles whose link refused frames at its inbox's bound (INBOX_BYTES undecoded)
+        within INBOX_WINDOW s: their telemetry is being lost at the door."""
+        now = time.monotonic()
+        return [f"vehicle {v}: {link.stats['inbox_full']} of its frames refused at the door, its link's inbox "
+                f"full ({link.inbox_bytes >> 20} MiB undecoded), the last {now - at:.0f} s ago"
+                for v, link in list(self.links.items())
+                if (at := link.inbox_full_at) is not None and now - at <= INBOX_WINDOW]
 
     def signing_problems(self) -> dict[int, str]:
         """Vehicles MAVLink 2 signing keeps apart from the service, and why, while their frames
@@ -832,18 +865,52 @@ class Service:
 
     def _queue_request(self, name: str, query: zenoh.Query, payload: bytes) -> None:
         """Hand a request to the worker, to be answered by it or, after QUERY_TIMEOUT s, by
-        its expiry (:meth:`_expire_queries`). On Zenoh's thread, which must not wait: with the
-        worker's queue full it is refused at once (nothing done, counted)."""
+        its expiry (:meth:`_expire_queries`). On Zenoh's thread, which must not wait. It goes
+        into the requests' lane, taken by the worker in order with the inputs queued before it;
+        a stop or pause (:func:`is_urgent`) at the worker's next step, ahead of them, and never
+        refused for a full input queue (it only makes the service do less, so the inputs that
+        came before it are as well handled after). Any other request that finds the worker's
+        queue full, and any that finds the lane full, is refused at once (nothing done,
+        counted): ask again."""
+        urgent = is_urgent(name, payload)
         with self._queries_lock:
             qid = self._next_query
             self._next_query += 1
             self._queries[qid] = (time.monotonic(), name, query)
-        try:
-            self._queue.put_nowait(("query", name, query, payload, qid))
-        except queue.Full:
+        why = None
+        with self._requests_lock:
+            if len(self._requests) >= MAX_REQUESTS - (0 if urgent else URGENT_RESERVE):
+                why = f"{len(self._requests)} requests wait for the worker: ask again"
+            elif not urgent and self._queue.full():
+                why = f"the worker is behind on its input ({self._queue.qsize()} inputs queued): ask again"
+            else:
+                self._requests.append((self._queue.puts, urgent, name, query, payload, qid))
+                self._urgent += urgent
+        if why is not None:
             if self._take_query(qid):
-                self._refuse_query(name, query, [f"the worker is behind on its input ({self._queue.qsize()} "
-                                                 "inputs queued): ask again"])
+                self._refuse_query(name, query, [why])
+            return
+        try:   # wake the worker (when its queue is full it is not waiting)
+            self._queue.put_nowait(_WAKE)
+        except queue.Full:
+            pass
+
+    def _take_requests(self, core: ServiceCore) -> None:
+        """Answer the requests that are due: each once every input put before it is handled,
+        and, while a stop or pause waits, every one up to it at once (in their order)."""
+        while self._requests:
+            with self._requests_lock:
+                if not self._requests:
+                    return
+                after, urgent, name, query, payload, qid = self._requests[0]
+                ahead = after > self._inputs_handled
+                if ahead and not self._urgent:
+                    return
+                self._requests.popleft()
+                self._urgent -= urgent
+            if ahead:
+                self.requests_ahead += 1
+            self._handle(core, ("query", name, query, payload, qid), time.monotonic())
 
     def _take_query(self, qid: int) -> bool:
         """Take request ``qid`` to answer it (False: it was answered already, by its expiry)."""
@@ -862,6 +929,12 @@ class Service:
         with self._queries_lock:
             late = [qid for qid, (t, _n, _q) in self._queries.items() if now - t > QUERY_TIMEOUT]
             expired = [self._queries.pop(qid) for qid in late]
+        if late:   # out of the lane too, so that expired requests hold no place in it
+            gone = set(late)
+            with self._requests_lock:
+                kept = [r for r in self._requests if r[5] not in gone]
+                self._urgent -= sum(r[1] for r in self._requests if r[5] in gone)
+                self._requests = collections.deque(kept)
         for queued, name, query in expired:
             self._refuse_query(name, query, self.worker_problems()
                                or [f"the worker has not taken it in {now - queued:.1f} s (behind on its input)"])
@@ -896,18 +969,23 @@ class Service:
                     self._caught_up_now()
                     # quiet for a tick: write the deferred plans now rather than with the next step
                     core.journal.flush_deferred()
+                self._take_requests(core)   # those due before this input, and a stop or pause
                 now = time.monotonic()
                 if item is not None:
                     self._handle(core, item, now)
+                    self._inputs_handled += 1
                     # drain what is already there before the periodic work (DRAIN_BATCH)
                     for _ in range(self.drain_batch):
+                        self._take_requests(core)
                         if self._queue.empty():   # (one consumer: not empty, the get succeeds)
                             self._caught_up_now()
                             break
                         self._handle(core, self._queue.get_nowait(), time.monotonic())
+                        self._inputs_handled += 1
                     else:
                         if not self._queue.empty():
                             self._fell_behind()   # a whole batch and more queued: behind until it drains
+                    self._take_requests(core)
                 while self._counts:
                     self._handle(core, self._counts.popleft(), time.monotonic())
                 core.tick(time.monotonic())
@@ -937,7 +1015,13 @@ class Service:
                 left.append(self._queue.get_nowait())
             except queue.Empty:
                 break
+        with self._requests_lock:
+            left += [("query", name, query, payload, qid) for _a, _u, name, query, payload, qid in self._requests]
+            self._requests.clear()
+            self._urgent = 0
         for item in left:
+            if item is _WAKE:
+                continue
             if item[0] == "query":
                 if self._take_query(item[4]):
                     why = f"service/{item[1]}: not answered, nothing done: the service is stopping"
@@ -964,6 +1048,7 @@ class Service:
                 core.reject(item[1], item[2])
             elif kind == "missed":
                 core.bearings_missed(item[1], item[2], now)
+            # _WAKE: nothing (it woke the worker for a request)
         except StorageError:
             raise   # fail-stop: nothing more is accepted or commanded, the heartbeat stops
         except RobustlocError as exc:
@@ -994,6 +1079,8 @@ class Service:
             out["queue.dropped"] = self.dropped
         if self.pushed_back:
             out["queue.pushed_back"] = self.pushed_back
+        if self.requests_ahead:
+            out["queue.requests_ahead"] = self.requests_ahead
         if self.withheld:
             out["command.withheld_other_service"] = self.withheld
         return out

@@ -20,7 +20,10 @@ import pytest
 from conftest import wait_until
 from test_backlog import open_pair
 
+from robustloc.bridges import keys
+from robustloc.bridges.framing import new_mavlink
 from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.service import daemon
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 
@@ -152,3 +155,73 @@ def test_a_vehicle_silent_behind_a_stuck_link_is_lost_within_timeout_plus_grace(
     verdict = next(r for r in reversed(list(svc.core.rejections)) if "heartbeat lost" in r.reason)
     declared = verdict.time - (time.time() - time.monotonic())
     assert TIMEOUT < declared - silent <= TIMEOUT + GRACE + 1.0, declared - silent
+
+
+def test_a_stuck_links_inbox_is_bounded_in_bytes_and_keeps_heartbeats_acks_and_a_stations_frames(
+        tmp_path, monkeypatch):
+    """The link's thread held while the vehicle floods telemetry: the inbox stops at its byte
+    bound (64 KiB here), the telemetry past it refused at the door and counted
+    (``link.1.inbox_full``, ``dropped``), health degraded naming it; the vehicle's heartbeats
+    and acks and another station's command, in the bound's reserve, are all decoded once the
+    thread goes on, in order with what was kept."""
+    bound = 64 << 10
+    monkeypatch.setattr(daemon, "INBOX_BYTES", bound)
+    pair = open_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0)
+    station_key = keys.mavlink_in(config.prefix, 1)
+    sent: list[str] = []
+    seen: list[str] = []
+    station_seen: list[str] = []
+    vehicle = None
+    station = pair.b.declare_publisher(station_key)
+    try:
+        with Service(config, session=pair.a) as svc:
+            link = svc.links[1]
+            consumer = SlowConsumer(link)
+            link.add_callback(lambda msg: seen.append(msg.get_type()))
+            link.add_peer_callback(lambda msg: station_seen.append(msg.get_type()))
+            vehicle = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
+            assert vehicle.wait_for_peer(10.0)
+            consumer.stall()
+            vehicle.send(vehicle.mav.heartbeat_encode(10, 3, 1, 0, 4))   # the message the thread is held on
+            assert consumer.held.wait(10), "the link's thread never took a message"
+            for i in range(1500):   # ~177 bytes each as counted: past the bound from about the 370th
+                if i % 50 == 0:
+                    msg = vehicle.mav.heartbeat_encode(10, 3, 1, 0, 4)
+                elif i % 300 == 7:
+                    msg = vehicle.mav.command_ack_encode(176, 0, 0, 0, 245, 190)
+                else:
+                    msg = vehicle.mav.local_position_ned_encode(i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                vehicle.send(msg)
+                sent.append(msg.get_type())
+                time.sleep(0.0005)
+            smav = new_mavlink(250, 190)   # another ground station's mode command to the vehicle
+            station.put(bytes(smav.command_long_encode(1, 1, 176, 0, 1, 4, 0, 0, 0, 0, 0).pack(smav)))
+            assert wait_until(lambda: link.stats["inbox_full"] + link.backlog["queued"] >= 1501, 20), \
+                (link.stats, link.backlog)
+            held_backlog, held_stats = link.backlog, link.stats
+            health = svc.health()
+            counters = svc.core.all_counters()
+            consumer.resume()
+            assert wait_until(lambda: link.backlog["queued"] == 0 and len(station_seen) == 1, 20), link.backlog
+            after = link.stats
+    finally:
+        station.undeclare()
+        if vehicle is not None:
+            vehicle.close()
+        pair.b.close()
+        pair.a.close()
+    refused = held_stats["inbox_full"]
+    assert refused > 0 and held_stats["dropped"] == refused and after["inbox_full"] == refused, held_stats
+    # bounded: its frames within the bound and the reserve (an eighth more), however many came
+    assert held_backlog["queued_bytes_max"] <= bound + bound // 8, held_backlog
+    assert held_backlog["queued"] < 1500 - refused + 2, held_backlog
+    assert counters["link.1.inbox_full"] == refused, counters
+    assert health["status"] == "degraded" and any("refused at the door" in r for r in health["reasons"]), health
+    # every heartbeat and ack decoded (the held one first), the telemetry that fitted in order
+    # with them, the refused telemetry the only loss
+    assert seen[0] == "HEARTBEAT"
+    kept = seen[1:]
+    assert [t for t in kept if t != "LOCAL_POSITION_NED"] == [t for t in sent if t != "LOCAL_POSITION_NED"], kept
+    assert kept.count("LOCAL_POSITION_NED") == sent.count("LOCAL_POSITION_NED") - refused
+    assert station_seen == ["COMMAND_LONG"]
