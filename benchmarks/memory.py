@@ -1,6 +1,7 @@
 """Memory of a long mission: the service's RSS (and its journal writer's) from step 10 000 to 100 000.
 
     python benchmarks/memory.py [--steps 100000] [--from 10000] [--every 10000] [--tracemalloc]
+    python benchmarks/memory.py --inbox [--frames 234000] [--inbox-bytes N]
 
 A :class:`~robustloc.service.core.ServiceCore` on a real SQLite journal (its writer
 process included) drives one rover at full speed, in process, as ``step.py`` does
@@ -15,6 +16,15 @@ Prints a table and, last, one JSON line ``{"rss_growth_mb_10k_to_100k", "service
 "writer_rss_growth_mb", "bytes_per_step", "journal_growth_mb", "last_trim_ms", ...}``; the growth is from
 step ``--from`` to the last step (10 000 -> 100 000 by default; the key keeps its name
 for shorter runs, with ``from_step`` / ``to_step`` beside it).
+
+``--inbox``: a MAVLink link's inbox while its thread is stalled (the service's worker stuck:
+its link's thread waits for room in the worker's queue). Two real Zenoh sessions on loopback
+TCP, the service's kind of link (``inbox_bytes`` the service's INBOX_BYTES, or
+``--inbox-bytes``; 0: unbounded, as before the bound), its thread held by a consumer, and a
+vehicle sending ``--frames`` frames as fast as it can (an hour of a SITL's 65 frames/s by
+default: LOCAL_POSITION_NED, a HEARTBEAT every 65th). Prints the RSS and the inbox as its
+bound counts it every tenth of the frames, and one JSON line ``{"rss_growth_mb",
+"queued_bytes_max", "queued", "refused", "missed", "heartbeats_sent", "heartbeats_decoded", ...}``.
 """
 
 from __future__ import annotations
@@ -36,7 +46,7 @@ from ingest import rss_mb  # (benchmarks/: one home for reading VmRSS)
 from step import Rover  # (the same in-process rover as step.py)
 
 from robustloc.service.config import ServiceConfig
-from robustloc.service.daemon import pin_mmap_threshold
+from robustloc.service.daemon import INBOX_BYTES, pin_mmap_threshold
 from robustloc.service.journal import Journal
 
 
@@ -46,14 +56,86 @@ def sample(rover: Rover, journal: Journal, path: Path) -> dict[str, float]:
     return {"service": rss_mb(), "writer": rss_mb(journal.writer_pid), "journal": size / 2**20}
 
 
+def inbox(frames: int, inbox_bytes: int) -> None:
+    """A stalled link's inbox under ``frames`` of a vehicle's traffic (see the module docstring)."""
+    import threading
+
+    from ingest import free_port
+
+    from robustloc.bridges.mavlink_link import MavlinkLink
+    from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+
+    pin_mmap_threshold()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    a = open_session(ZenohSettings(listen=(endpoint,)))
+    b = open_session(ZenohSettings(connect=(endpoint,)))
+    go, held = threading.Event(), threading.Event()
+    beats_kept = 0
+
+    def stall(msg) -> None:   # holds the link's thread on its first message, as a full worker queue does
+        nonlocal beats_kept
+        beats_kept += msg.get_type() == "HEARTBEAT"
+        if not go.is_set():
+            held.set()
+            go.wait()
+
+    try:
+        gcs = MavlinkLink(a, 1, side="gcs", source_system=245, source_component=190, recv_queue=False,
+                          inbox_size=0, inbox_bytes=inbox_bytes)
+        gcs.add_callback(stall)
+        vehicle = MavlinkLink(b, 1, side="vehicle", source_system=1, source_component=1)
+        if not vehicle.wait_for_peer(10.0):
+            raise SystemExit("the links did not match")
+        vehicle.send(vehicle.mav.heartbeat_encode(10, 3, 1, 0, 4))
+        if not held.wait(10.0):
+            raise SystemExit("the link's thread took no frame")
+        gc.collect()
+        rss0, t0, beats, rows = rss_mb(), time.perf_counter(), 1, []
+        for k in range(1, frames + 1):
+            if k % 65 == 0:
+                vehicle.send(vehicle.mav.heartbeat_encode(10, 3, 1, 0, 4))
+                beats += 1
+            else:
+                vehicle.send(vehicle.mav.local_position_ned_encode(k, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            if k % max(frames // 10, 1) == 0 or k == frames:
+                time.sleep(0.5)   # what Zenoh still delivers reaches the inbox
+                gc.collect()
+                rows.append({"frames": k, "rss_mb": rss_mb() - rss0, **gcs.backlog, **gcs.stats})
+                r = rows[-1]
+                print(f"{k:>7} frames {time.perf_counter() - t0:6.1f} s: RSS {r['rss_mb']:+7.1f} MB  inbox "
+                      f"{r['queued']:>7} frames {r['queued_bytes'] / 2**20:6.2f} MiB  refused {r['inbox_full']:>7}",
+                      flush=True)
+        last = rows[-1]
+        go.set()
+        deadline = time.monotonic() + 120
+        while gcs.backlog["queued"] and time.monotonic() < deadline:
+            time.sleep(0.1)
+        print(json.dumps({"frames": frames, "inbox_bytes": inbox_bytes, "rss_growth_mb": round(last["rss_mb"], 1),
+                          "queued": last["queued"], "queued_bytes_max": last["queued_bytes_max"],
+                          "refused": last["inbox_full"], "missed": last["missed"],
+                          "heartbeats_sent": beats, "heartbeats_decoded": beats_kept,
+                          "load_avg": [round(x, 2) for x in os.getloadavg()]}))
+        vehicle.close()
+        gcs.close()
+    finally:
+        b.close()
+        a.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--inbox", action="store_true", help="a stalled MAVLink link's inbox, not a mission")
+    ap.add_argument("--frames", type=int, default=65 * 3600, help="--inbox: frames the vehicle sends")
+    ap.add_argument("--inbox-bytes", type=int, default=INBOX_BYTES, help="--inbox: the bound (0: none)")
     ap.add_argument("--steps", type=int, default=100_000)
     ap.add_argument("--from", dest="start", type=int, default=10_000, help="the step the growth is measured from")
     ap.add_argument("--every", type=int, default=10_000)
     ap.add_argument("--criterion", default="posterior-d")
     ap.add_argument("--tracemalloc", action="store_true", help="print the allocation sites that grew most")
     args = ap.parse_args()
+    if args.inbox:
+        inbox(args.frames, args.inbox_bytes)
+        return
     pin_mmap_threshold()
     rows = []
     with tempfile.TemporaryDirectory(prefix="robustloc-memory-") as tmp:
