@@ -21,10 +21,19 @@ from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.service.vehicles import (
-    BOOT_LIKE_WAIT, MISSED_WINDOW, NOT_READY_COMMANDS, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase,
+    BOOT_LIKE_WAIT, MISSED_WINDOW, NOT_READY_COMMANDS, NOT_RESUMED, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase,
 )
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
+#: in a start's or resume's reply: it waited for the frames of its vehicles that arrived before it
+_WAITED = {"description": "in a start's or resume's reply: it waited for the frames of its vehicles that "
+                          "arrived before it (service/mission)",
+           "type": "object", "required": ["s", "vehicles", "complete"],
+           "properties": {"s": {"description": "s from the request's arrival to its taking", "type": "number"},
+                          "vehicles": {"type": "array", "items": {"type": "integer"}},
+                          "complete": {"description": "every frame they sent before it was taken first (false: "
+                                                      "the wait's bound ran out, or a pause or stop came)",
+                                       "type": "boolean"}}}
 _MISSION = {"type": "object", "required": ["state", "reason", "steps", "max_steps", "paused_by_operator"],
             "properties": {"state": {"enum": [s.value for s in Mission]}, "reason": {"type": "string"},
                            "steps": {**_INT_MAP, "additionalProperties": {"type": "integer"}},
@@ -32,7 +41,8 @@ _MISSION = {"type": "object", "required": ["state", "reason", "steps", "max_step
                            "paused_by_operator": {**_INT_MAP, "additionalProperties": {"type": "string"}},
                            "note": {"description": "in a command's reply: \"already <state>\" when the mission "
                                                    "was in the state the command asks for (nothing changed)",
-                                    "type": "string"}}}
+                                    "type": "string"},
+                           "waited": _WAITED}}
 #: the run-time keys of a config reply, typed as ServiceConfig declares them
 _RUNTIME_PROPERTIES = {f.name: {"type": {"int": "integer", "float": "number", "bool": "boolean", "str": "string"}[f.type]}
                        for f in fields(ServiceConfig) if f.name in RUNTIME_KEYS}
@@ -52,6 +62,9 @@ REPLY_SCHEMAS = {
                            "journal": {"type": "object"}, "timings": {"type": "object"},
                            "dropped": {"type": "integer"}, "pushed_back": {"type": "integer"},
                            "behind": {"type": "boolean"},
+                           "commands_waiting": {"description": "starts and resumes waiting for the frames of "
+                                                               "their vehicles that arrived before them",
+                                                "type": "integer"},
                            "links": {**_INT_MAP, "additionalProperties": {
                                "type": "object", "additionalProperties": {"type": "integer"}}}}}, _REFUSED],
     },
@@ -80,6 +93,11 @@ REPLY_SCHEMAS = {
                            "vehicles_not_ready": {"type": "array", "items": {"type": "integer"}},
                            "vehicles_paused_by_operator": {"type": "array", "items": {"type": "integer"}},
                            "paused_by_operator": {"type": "integer"},
+                           "not_resumed": {
+                               "description": "per vehicle (its id as a string) paused by its operator although "
+                                              "auto_resume_after_own_failsafe is on: why its failsafe's mode was "
+                                              "not taken for the vehicle's own failsafe",
+                               **_INT_MAP, "additionalProperties": {"type": "string"}},
                            "estimator_failures": {"type": "integer"},
                            "input_behind": {"type": "boolean"},
                            "other_services": {"type": "array", "items": {"type": "string"}},
@@ -288,6 +306,31 @@ class ServiceApi:
             return True
         return False
 
+    def command_order(self, name: str, payload: bytes) -> tuple[int, ...] | None:
+        """Where request ``payload`` to queryable ``name`` goes among the vehicles' frames
+        (service.daemon): the vehicles whose frames that arrived before it it is taken after,
+        for a start or resume (it hands them to the service: an operator's change that came
+        first is taken first); ``()`` for a pause or stop (they take control away: taken at once,
+        with every request before them); None for any other (a read, a config change, a request
+        that is refused): answered in its turn, nothing to order."""
+        if name != "mission" or not payload or len(payload) > MAX_PAYLOAD:
+            return None
+        try:
+            request = _DECODE_REQUEST(payload.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError, RecursionError):
+            return None
+        if not isinstance(request, dict):
+            return None
+        command, vehicle = request.get("command"), request.get("vehicle")
+        if command in ("pause", "stop") and vehicle is None:
+            return ()
+        if command not in ("start", "resume"):
+            return None
+        if vehicle is None:
+            return tuple(self.vehicles)
+        named = command == "resume" and isinstance(vehicle, int) and not isinstance(vehicle, bool)
+        return (vehicle,) if named and vehicle in self.vehicles else None
+
     def request(self, name: str, payload: bytes) -> dict[str, Any]:
         """Answer a ``config`` or ``mission`` queryable request with a payload (JSON bytes):
         ``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``; every refusal is counted."""
@@ -414,7 +457,10 @@ class ServiceApi:
                 "vehicles_lost": lost, "vehicles_rebooted": rebooted, "vehicles_not_ready": not_ready,
                 "input_behind": behind,
                 "vehicles_paused_by_operator": [v for v, vs in self.vehicles.items() if vs.control == Control.OPERATOR],
-                "paused_by_operator": self.counters.get("vehicle.paused_by_operator", 0), "uptime_s": round(now - self.started_wall, 3),
+                "paused_by_operator": self.counters.get("vehicle.paused_by_operator", 0),
+                "not_resumed": {v: vs.control_reason.partition(NOT_RESUMED)[2] for v, vs in self.vehicles.items()
+                                if vs.control == Control.OPERATOR and NOT_RESUMED in vs.control_reason},
+                "uptime_s": round(now - self.started_wall, 3),
                 "last_update_age_s": None if self.last_update_wall is None else round(now - self.last_update_wall, 3),
                 "estimator_failures": self.counters.get("estimator.failures", 0)}
 

@@ -32,10 +32,17 @@ bearing but completes no step, and the resume gives up the step it was on and pl
 next from where the vehicle is (:meth:`VehicleState.handed_back`). The one configured exception,
 ``auto_resume_after_own_failsafe``, applies only to a failsafe's mode (FAILSAFE_MODES, still
 armed) seen when the service's link to the vehicle comes back (its heartbeat was lost, or
-the service restarted): the failsafe was then most likely the service's own link's. Across
+the service restarted), and only when the vehicle's own words say it was its GCS failsafe
+(Rover's "GCS Failsafe" or "GCS Failsafe Cleared", GCS_FAILSAFE_TEXTS) and no other ground
+station was heard driving it around the outage (:meth:`VehicleState.failsafe_evidence`): a
+station's HOLD made while the service heard nothing looks the same on the wire. Until the
+words come (at most ``heartbeat_timeout`` s of arrivals) nothing is sent; without them the
+human wins (:attr:`VehicleState.failsafe_wait`). Across
 a restart the same rule holds: what the service left each vehicle in (ready, its own
 change, a reboot) is journaled as a ``control`` event with a ``link`` field, and the first
-heartbeat after the restart is judged against it (:attr:`VehicleState.left_as`). A vehicle
+heartbeat after the restart is judged against it (:attr:`VehicleState.left_as`); a takeover
+is journaled with when it was taken and the step's arrival (:meth:`VehicleState.takeover_fact`),
+so a vehicle its operator had is restored on the same step, as live. A vehicle
 armed in another mode than GUIDED when first heard, with no such journaled state, is its
 operator's too. A mode or arming
 change the service commanded itself (HOLD at a stop, a hold for want of bearings) is
@@ -55,6 +62,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import re
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -152,6 +160,20 @@ OWN_TARGETS = 64
 #: the modes an autopilot's failsafe enters (ArduPilot Rover FS_ACTION: Hold, RTL, SmartRTL),
 #: armed: only these, seen just after the service's link came back, can be its own failsafe's
 FAILSAFE_MODES = frozenset((autopilot.Mode.HOLD, autopilot.Mode.RTL, autopilot.Mode.SMART_RTL))
+#: the words ArduPilot Rover says of its GCS failsafe (Rover/failsafe.cpp, STATUSTEXT): "GCS
+#: Failsafe" (WARNING) as it takes its FS_ACTION, "GCS Failsafe Cleared" (INFO) once the
+#: heartbeat of its SYSID_MYGCS comes back, before any heartbeat that is not MAV_STATE_CRITICAL.
+#: The same words of another failsafe ("Throttle Failsafe": its RC link's) name no failsafe of
+#: the service's link (:func:`failsafe_words`)
+GCS_FAILSAFE_TEXTS = ("GCS Failsafe", "GCS Failsafe Cleared")
+#: Rover's words of any failsafe event: "<type> Failsafe", "<type> Failsafe Cleared"
+FAILSAFE_TEXT = re.compile(r"(?P<kind>[A-Za-z][A-Za-z0-9 ]*) Failsafe( Cleared)?")
+#: what follows a takeover's reason when ``auto_resume_after_own_failsafe`` did not take the vehicle
+#: back (then why not: health's ``not_resumed``)
+NOT_RESUMED = "; not resumed (auto_resume_after_own_failsafe): "
+#: why a failsafe's mode after an outage is not taken back when the vehicle never said it was its GCS failsafe
+NO_FAILSAFE_WORDS = ('no word of a GCS failsafe from the vehicle ("GCS Failsafe" or "GCS Failsafe Cleared") '
+                     "within heartbeat_timeout s of that heartbeat")
 
 
 class Link(enum.StrEnum):
@@ -194,6 +216,17 @@ class Mission(enum.StrEnum):
     COMPLETED = "completed"
 
 
+def failsafe_words(text: str) -> bool | None:
+    """What an autopilot's STATUSTEXT says of a failsafe event, in Rover's words
+    (FAILSAFE_TEXT): True, its GCS failsafe (GCS_FAILSAFE_TEXTS); False, another failsafe
+    ("Throttle Failsafe"); None, no failsafe event ("PreArm: Throttle below failsafe", "Mode
+    HOLD")."""
+    text = text.strip()
+    if text in GCS_FAILSAFE_TEXTS:
+        return True
+    return False if FAILSAFE_TEXT.fullmatch(text) else None
+
+
 def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
     """A bearing's identity for the duplicate check: (sensor, seq, time); a sensor that
     does not number its bearings (seq 0) is told apart by its azimuth as well."""
@@ -225,8 +258,9 @@ class VehicleState:
     phase: Phase = Phase.IDLE
     control: Control = Control.SERVICE
     control_reason: str = ""
-    #: vehicle clock s of its newest sample when its operator took it (None: the service's, or
-    #: taken before a restart): a bearing taken by then can still complete the service's step
+    #: vehicle clock s of its newest sample when its operator took it (journaled with the takeover,
+    #: restored by a restart; None: the service's, or taken in an older version's journal without
+    #: it): a bearing taken by then can still complete the service's step
     operator_since: float | None = None
     hb_wall: float | None = None     # clock s the worker took its autopilot's last heartbeat
     #: clock s that heartbeat arrived (the transport's stamp; when it was taken where nothing stamps it)
@@ -238,6 +272,9 @@ class VehicleState:
     last_command_wall: float = -math.inf
     #: GUIDED / arm commands sent since the vehicle was last ready (health: NOT_READY_COMMANDS)
     configure_commands: int = 0
+    #: commands it acks (autopilot.ACKED_COMMANDS: mode, arm, requests) the service sent since
+    #: it last acked one of the service's: an autopilot that signs drops unsigned ones unanswered
+    commands_unanswered: int = 0
     status_text: str = ""   # the autopilot's latest STATUSTEXT (at most 50 characters)
     telemetry: deque = field(default_factory=lambda: deque(maxlen=4096))   # (t s, x, y)
     #: (t s, x, y) where the vehicle was before its first live telemetry sample, just after a
@@ -315,6 +352,10 @@ class VehicleState:
     report_gate: float | None = None
     #: clock s the newest message of its autopilot the service took arrived (the transport's stamp)
     arrived_last: float = -math.inf
+    #: s: the longest its autopilot was quiet (no message of it arrived) since its last
+    #: heartbeat, to the message being taken: a silence of every message, not one heartbeat
+    #: lost beside its telemetry, may be a boot
+    quiet_longest: float = 0.0
     #: clock s the vehicle's latest reported destination (POSITION_TARGET_*) arrived, None: none
     #: since the service heard it (its SRn_EXT_STAT may be 0); against :attr:`back_wall`
     report_wall: float | None = None
@@ -344,6 +385,18 @@ class VehicleState:
     #: newest sample then: when its operator took it, if so); judged by its clock
     #: (:meth:`VehicleControl._judge_boot_like`)
     boot_like: tuple[str, float, float] | None = None
+    #: arrival (clock s) of the autopilot's last STATUSTEXT of its GCS failsafe (:func:`failsafe_words`)
+    gcs_failsafe_said: float | None = None
+    #: (text, arrival clock s) of its last STATUSTEXT that names another failsafe
+    other_failsafe_said: tuple[str, float] | None = None
+    #: (system, clock s) of the last other ground station heard driving it: a command on its
+    #: key, or the vehicle's accepted answer to one (also while its link is lost)
+    station_heard: tuple[int, float] | None = None
+    #: a failsafe's mode seen just after its link came back, with ``auto_resume_after_own_failsafe``
+    #: and no word of the vehicle's yet: (the reason it is its operator's if none comes, the
+    #: arrival clock s by which it must); nothing is sent meanwhile
+    #: (:meth:`VehicleControl._judge_failsafe_wait`)
+    failsafe_wait: tuple[str, float] | None = None
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
     #: arrivals (clock s) of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
@@ -439,6 +492,24 @@ class VehicleState:
         self.blind_moves = self.blind_moves + 1 if self.bearings_used == self.bearings_at_plan else 0
         self.bearings_at_plan = self.bearings_used
 
+    def failsafe_evidence(self, margin: float) -> tuple[bool | None, str]:
+        """Whether the failsafe's mode it was found in as its link came back is its GCS failsafe
+        for the service's lost link, on what was heard since the outage began (its last
+        heartbeat before the loss; after a restart of ours, since the start): (True, ""): its
+        own words say so (GCS_FAILSAFE_TEXTS) and no other station was heard; (False, why
+        not): a ground station was heard driving it from ``margin`` s before the outage, or its
+        words name another failsafe; (None, ""): no word of it yet. Where it is not known, the
+        human wins: only True lets ``auto_resume_after_own_failsafe`` take it back."""
+        since = -math.inf if self.back_after_restart or self.lost_heard is None else self.lost_heard
+        if self.station_heard is not None and self.station_heard[1] >= since - margin:
+            return False, f"a ground station (system {self.station_heard[0]}) was heard driving it around the outage"
+        if self.other_failsafe_said is not None and self.other_failsafe_said[1] >= since:
+            return False, (f'its own words name another failsafe ("{self.other_failsafe_said[0]}"), not the GCS '
+                           "failsafe of the service's link")
+        if self.gcs_failsafe_said is not None and self.gcs_failsafe_said >= since:
+            return True, ""
+        return None, ""
+
     def handed_back(self) -> None:
         """Its operator hands it back (a resume, live or read back from the journal): the
         service's again, its moves without a bearing counted from 0, and a step it was on
@@ -449,6 +520,37 @@ class VehicleState:
         self.operator_since = None
         if self.phase in (Phase.MOVING, Phase.AWAITING_BEARING):
             self.phase, self.target, self.plan_time, self.arrival_time = Phase.IDLE, None, None, None
+
+    def taken_over(self, reason: str, since: float | None) -> None:
+        """Its operator took it (live, or read back from the journal): ``since``, vehicle clock s
+        it was taken at (:attr:`operator_since`; None: not known)."""
+        self.control, self.control_reason, self.operator_since = Control.OPERATOR, reason, since
+
+    def takeover_fact(self, since: float) -> dict[str, Any]:
+        """What a takeover's journal event keeps of the step it cuts short, for a restart to be
+        where the live service is (:meth:`restore_arrival`): ``since`` (vehicle clock s it was
+        taken at, when known), ``arrived`` (vehicle clock s of its arrival at the service's
+        target, when it awaited the step's bearing) and ``samples``, the telemetry samples
+        [t s, x, y] no pose or update of the journal holds, that a bearing taken by then is
+        placed from: the one the arrival was seen at and the newest."""
+        fact: dict[str, Any] = {} if not math.isfinite(since) else {"since": since}
+        samples = [self.telemetry[-1]] if self.telemetry else []
+        if self.phase == Phase.AWAITING_BEARING and self.arrival_time is not None:
+            fact["arrived"] = self.arrival_time
+            first = next((s for s in self.telemetry if s[0] >= self.arrival_time - 1e-6), None)
+            if first is not None and first is not samples[0]:
+                samples.insert(0, first)
+        if samples:
+            fact["samples"] = [[float(c) for c in s[:3]] for s in samples]
+        return fact
+
+    def restore_arrival(self, arrived: float, now: float) -> None:
+        """A journaled takeover says it had arrived at its restored target, at vehicle clock s
+        ``arrived``: it awaits the step's bearing again, as the live service's vehicle does
+        (a bearing taken by :attr:`operator_since` completes the step, :meth:`completes_step`)."""
+        if self.phase == Phase.MOVING and self.target is not None:
+            self.phase, self.arrival_time, self.arrival_wall, self.plan_time = \
+                Phase.AWAITING_BEARING, arrived, now, None
 
     def completes_step(self, t: float) -> bool:
         """A bearing taken at vehicle time ``t`` s completes its step: it arrived and awaits
@@ -595,7 +697,8 @@ class VehicleState:
             "origin": None if self.origin is None else list(self.origin),
             "other_systems": sorted(self.other_systems), "other_components": sorted(self.other_components),
             "other_autopilots": sorted(self.other_autopilots), "not_rover": self.not_rover,
-            "configure_commands": self.configure_commands, "moves_without_bearing": self.blind_moves,
+            "configure_commands": self.configure_commands, "commands_unanswered": self.commands_unanswered,
+            "moves_without_bearing": self.blind_moves,
             "status_text": self.status_text,
         }
 
@@ -614,6 +717,8 @@ class VehicleControl:
 
     def _send_command(self, vs: VehicleState, cmd: autopilot.Command) -> None:
         """Send ``cmd`` to the vehicle's autopilot (system ``vs.vehicle``, ``autopilot_component``)."""
+        if isinstance(cmd, autopilot.ACKED_COMMANDS):
+            vs.commands_unanswered += 1
         self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd, self.config.autopilot_component))
 
     def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False,
@@ -650,6 +755,7 @@ class VehicleControl:
                 return
             vs.not_rover = None
         vs.catching_up = late
+        vs.quiet_longest = max(vs.quiet_longest, arrived - vs.arrived_last)
         vs.arrived_last = max(vs.arrived_last, arrived)
         if late:
             self.counters["mavlink.late"] += 1
@@ -678,10 +784,13 @@ class VehicleControl:
         elif isinstance(tm, GlobalOrigin):
             self._on_origin(vs, tm)
         elif isinstance(tm, CommandAck):
+            if not tm.for_other_than(self.config.system_id):
+                vs.commands_unanswered = 0   # it answers the service's commands (whatever it answered)
             if tm.for_other_than(self.config.system_id):
                 # another ground station's command, answered on a link the service hears
                 self.counters["mavlink.ack_for_other"] += 1
                 if tm.accepted and tm.command in TAKEOVER_COMMANDS:
+                    vs.station_heard = (tm.target_system, arrived)
                     self._taken_by_station(vs, f"system {tm.target_system} commanded it "
                                                f"({autopilot.command_name(tm.command)}, accepted)")
             elif tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
@@ -719,6 +828,14 @@ class VehicleControl:
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
             vs.status_text = tm.text   # e.g. ArduPilot's "PreArm: ..." while it refuses to arm
+            said = failsafe_words(tm.text)
+            if said is not None:
+                if said:
+                    vs.gcs_failsafe_said = arrived
+                else:
+                    vs.other_failsafe_said = (tm.text.strip(), arrived)
+                if vs.failsafe_wait is not None and self._judge_failsafe_wait(vs) and vs.link == Link.CONFIGURING:
+                    self._configure(vs, now)
 
     def _not_rover(self, vs: VehicleState, why: str) -> None:
         """Its autopilot's heartbeat is none of an ArduPilot Rover's (:func:`autopilot.not_rover`:
@@ -778,6 +895,7 @@ class VehicleControl:
         if what is None:
             return
         self.counters["mavlink.other_station_command"] += 1
+        vs.station_heard = (msg.get_srcSystem(), self.clock())   # also while its link is lost
         self._taken_by_station(vs, f"system {msg.get_srcSystem()} sent it {what}")
 
     def _on_mission_ack(self, vs: VehicleState, ack: MissionAck, now: float) -> None:
@@ -801,6 +919,7 @@ class VehicleControl:
         asked = vs.mission_requests.pop(ack.target_system, None)
         if asked is not None and now - asked <= self.config.heartbeat_timeout:
             return
+        vs.station_heard = (ack.target_system, now)   # a guided waypoint, or a clear: a station at it
         if self.config.target_reports and self._watching(vs) and vs.mode == GUIDED and vs.own_targets \
                 and vs.report_wall is not None and now - vs.report_wall <= self.config.heartbeat_timeout:
             vs.ack_unexplained = (ack.target_system, now)
@@ -918,13 +1037,14 @@ class VehicleControl:
         before a start too: a view maps through the origin before the first plan): the
         request only asks the vehicle to send a message, it changes nothing on it. Only of
         a vehicle whose link is configuring, ready or connected and whose clock was seen to go on;
-        never of one an operator took over, nor of a rebooted one (its new origin would be
+        never of one an operator took over or that may be its operator's (:attr:`VehicleState.failsafe_wait`),
+        nor of a rebooted one (its new origin would be
         ignored, :meth:`_on_origin`). Its COMMAND_ACK is told from a ground station's by
         ``origin_asked``."""
         for vs in self.vehicles.values():
             if vs.origin is not None or vs.origin_wall is None or vs.origin_requests >= ORIGIN_REQUESTS \
                     or vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE \
+                    or vs.control != Control.SERVICE or vs.failsafe_wait is not None \
                     or not vs.clock_checked \
                     or now - vs.origin_wall < self.config.command_retry:
                 continue
@@ -939,7 +1059,8 @@ class VehicleControl:
         it sends it slower than that (RATE_SLACK): a rate a ground station on the link asked
         for is never lowered, and one a station set back later is not fought over. Of a
         vehicle whose link is configuring, ready or connected, whose clock was seen to go on,
-        and that is the service's (never of one an operator took over).
+        and that is the service's (never of one an operator took over, nor while it may be its
+        operator's: :attr:`VehicleState.failsafe_wait`).
 
         One request is in flight at a time: a COMMAND_ACK says which command it answers but
         not which message, so an answer is the in-flight request's (:meth:`_on_rate_ack`),
@@ -948,14 +1069,15 @@ class VehicleControl:
         are the confirmation: a message seen at the rate since its request is settled without
         its answer (a lost ack). Without either, the request goes again every
         ``command_retry`` s, at most RATE_REQUESTS times. After a silence of the vehicle (a
-        boot, :meth:`VehicleState.rates_afresh`) every rate is measured and asked again."""
+        boot: every message of it, not one heartbeat lost beside its telemetry,
+        :meth:`VehicleState.rates_afresh`) every rate is measured and asked again."""
         rate = self.config.telemetry_rate_hz
         if rate <= 0:
             return
         interval = 1.0 / rate
         for vs in self.vehicles.values():
             if vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE or not vs.clock_checked \
+                    or vs.control != Control.SERVICE or vs.failsafe_wait is not None or not vs.clock_checked \
                     or now - vs.rate_wall < self.config.command_retry:
                 continue
             m = vs.rate_pending
@@ -1037,8 +1159,11 @@ class VehicleControl:
         # an autopilot is silent while it boots: only a heartbeat that arrived after a silence
         # can be its first (not one that came in its steady rhythm while the worker was stuck)
         silent = vs.hb_heard is None or arrived - vs.hb_heard > BOOT_SILENCE
-        if silent and vs.hb_heard is not None and (vs.rate_settled or vs.rate_pending is not None):
-            # maybe its boot: a rebooted ArduPilot is at its SRn_ rates again
+        quiet, vs.quiet_longest = vs.quiet_longest, 0.0
+        if silent and vs.hb_heard is not None and quiet > BOOT_SILENCE \
+                and (vs.rate_settled or vs.rate_pending is not None):
+            # maybe its boot (all of it silent, not a heartbeat lost beside its telemetry): a
+            # rebooted ArduPilot is at its SRn_ rates again
             vs.rates_afresh()
             self.counters["vehicle.telemetry_rate_recheck"] += 1
         vs.hb_wall, vs.hb_heard = now, arrived
@@ -1120,15 +1245,32 @@ class VehicleControl:
             # worker that stalled, then took what queued meanwhile, does not bring a later
             # mode change (an operator's HOLD) into the window
             back = vs.back_wall is not None and arrived - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
-            own = back and vs.armed and vs.mode in FAILSAFE_MODES
-            if not (own and self.config.auto_resume_after_own_failsafe):
+            # ... and only when the vehicle's own words say it was its GCS failsafe and no other
+            # station was heard driving it (VehicleState.failsafe_evidence): a station's HOLD made
+            # while the service heard nothing looks the same on the wire
+            auto = back and vs.armed and vs.mode in FAILSAFE_MODES and self.config.auto_resume_after_own_failsafe
+            said, why_not = vs.failsafe_evidence(self.config.heartbeat_timeout) if auto else (None, "")
+            if not (auto and said):
                 where = ("" if not back else " while the service was down" if vs.back_after_restart
                          else " while its link was lost")
                 # into GUIDED from another mode (a ground station's "guided") is no leaving of it
                 entered = vs.mode == GUIDED and before is not None and before[0] != GUIDED
                 reason = (f"{'entered GUIDED' if entered else 'left GUIDED/armed'} (mode {vs.mode}, armed "
                           f"{vs.armed}) without a command of the service" + where)
-                if not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times) and (
+                if auto and said is None and vs.failsafe_wait is None:
+                    # Rover says "GCS Failsafe Cleared" once the service's heartbeat reaches it
+                    # again (its "GCS Failsafe" went out while the link was down): nothing is
+                    # sent until it comes, or heartbeat_timeout s of arrivals pass without it
+                    vs.failsafe_wait = (reason + NOT_RESUMED,
+                                        arrived + self.config.heartbeat_timeout)
+                    self.counters["vehicle.failsafe_words_awaited"] += 1
+                    log.info("vehicle %d in %s, armed, as its link came back: nothing sent until it says it was its "
+                             "GCS failsafe (at most %g s)", vehicle, autopilot.mode_name(vs.mode),
+                             self.config.heartbeat_timeout)
+                elif auto:
+                    why_not = why_not or "its mode changed again before it said a word of a GCS failsafe"
+                    self._operator_takeover(vs, reason + NOT_RESUMED + why_not)
+                elif not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times) and (
                         silent or vs.back_since is not None):
                     # what an autopilot's first heartbeat after its boot looks like (disarmed, its
                     # INITIAL_MODE), after a silence or with its telemetry gone back: its clock
@@ -1323,6 +1465,8 @@ class VehicleControl:
     def _configure(self, vs: VehicleState, now: float) -> None:
         """Toward GUIDED and armed: observe, and command only a vehicle the service
         controls while the mission runs (a ground station's choice stands otherwise)."""
+        if vs.failsafe_wait is not None and not self._judge_failsafe_wait(vs):
+            return   # the vehicle's words of its failsafe may still come
         if not vs.clock_checked or self.input_behind or vs.catching_up:
             return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up (also on its frames)
         if vs.own_change is not None:
@@ -1353,6 +1497,28 @@ class VehicleControl:
         else:
             self.counters["command.arm"] += 1
             self._send_command(vs, Arm(True))
+
+    def _judge_failsafe_wait(self, vs: VehicleState) -> bool:
+        """Judge a failsafe's mode awaiting the vehicle's words (:attr:`VehicleState.failsafe_wait`)
+        on what has been heard (:meth:`VehicleState.failsafe_evidence`): its GCS failsafe said
+        in time, the service's again (configured as after any outage); a station heard, another
+        failsafe named, or an input of the vehicle taken that arrived after the wait's end with
+        no word: its operator's. True once judged (then configure it); False while it still waits."""
+        reason, due = vs.failsafe_wait
+        said, why_not = vs.failsafe_evidence(self.config.heartbeat_timeout)
+        if said and vs.gcs_failsafe_said <= due:
+            vs.failsafe_wait = None
+            self.counters["vehicle.own_failsafe_said"] += 1
+            log.info("vehicle %d said its GCS failsafe for the service's lost link: taken back "
+                     "(auto_resume_after_own_failsafe)", vs.vehicle)
+            return True
+        if said is None and vs.arrived_last <= due:
+            return False
+        vs.failsafe_wait = None
+        if said is not False:
+            self.counters["vehicle.failsafe_unsaid"] += 1
+        self._operator_takeover(vs, reason + (why_not or NO_FAILSAFE_WORDS))
+        return True
 
     def _report_gate_open(self, vs: VehicleState, now: float) -> bool:
         """No wait for the vehicle's reported destination (:attr:`VehicleState.report_gate`)
@@ -1512,10 +1678,10 @@ class VehicleControl:
         if cmd is None:
             return
         # not one whose change awaits its clock's judgement (a reboot or an operator's: neither
-        # is the service's to act on)
+        # is the service's to act on), nor its words (its failsafe's or a human's)
         held = [vs for vs in self.vehicles.values()
                 if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING)
-                and vs.boot_like is None]
+                and vs.boot_like is None and vs.failsafe_wait is None]
         why = f"on_complete {action}: {reason}"
         if held:   # one transaction for them all, before any is sent
             self.journal.append_many([("control", vs.vehicle, self._own_fact(vs, cmd, why)) for vs in held])
@@ -1613,13 +1779,14 @@ class VehicleControl:
         vehicle clock s it was taken at (:attr:`VehicleState.operator_since`; default its newest
         sample now)."""
         if vs.control == Control.OPERATOR:
-            vs.report_gate, vs.ack_unexplained = None, None   # an operator's: nothing to wait for
+            # an operator's: nothing to wait for
+            vs.report_gate, vs.ack_unexplained, vs.failsafe_wait = None, None, None
             return
-        self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason},
-                            vehicle=vs.vehicle)
-        vs.report_gate, vs.ack_unexplained = None, None
-        vs.control, vs.control_reason = Control.OPERATOR, reason
-        vs.operator_since = vs.newest_time if since is None else since
+        since = vs.newest_time if since is None else since
+        self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason,
+                                        **vs.takeover_fact(since)}, vehicle=vs.vehicle)
+        vs.report_gate, vs.ack_unexplained, vs.failsafe_wait = None, None, None
+        vs.taken_over(reason, since)
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
         self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "
