@@ -313,16 +313,11 @@ class ServiceApi:
         first is taken first); ``()`` for a pause or stop (they take control away: taken at once,
         with every request before them); None for any other (a read, a config change, a request
         that is refused): answered in its turn, nothing to order."""
-        if name != "mission" or not payload or len(payload) > MAX_PAYLOAD:
+        mission = mission_request(name, payload)
+        if mission is None:
             return None
-        try:
-            request = _DECODE_REQUEST(payload.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError, RecursionError):
-            return None
-        if not isinstance(request, dict):
-            return None
-        command, vehicle = request.get("command"), request.get("vehicle")
-        if command in ("pause", "stop") and vehicle is None:
+        command, vehicle = mission
+        if command in URGENT_COMMANDS and vehicle is None:
             return ()
         if command not in ("start", "resume"):
             return None
@@ -528,20 +523,29 @@ def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
 #: one decoder made once for the config and mission requests
 _DECODE_REQUEST = json.JSONDecoder(parse_constant=_no_constant, object_pairs_hook=_no_duplicate_keys).decode
 
-#: mission commands that only make the service do less: the daemon's worker takes them at its
-#: next step, ahead of the inputs queued before them (Service._queue_request)
-URGENT_COMMANDS = frozenset({"stop", "pause"})
+#: mission commands that take control away, so only make the service do less: the daemon's
+#: worker takes them at its next step, ahead of the inputs queued before them
+#: (Service._queue_request), and at once among the vehicles' frames (command_order)
+URGENT_COMMANDS = ("pause", "stop")
 
 
-def is_urgent(name: str, payload: bytes) -> bool:
-    """Whether a request with ``payload`` is a mission stop or pause (URGENT_COMMANDS),
-    read as :meth:`ServiceCore.request` reads it; anything else, a malformed request included
-    (the worker refuses it in its turn), is not."""
+def mission_request(name: str, payload: bytes) -> tuple[Any, Any] | None:
+    """(command, vehicle) of a ``mission`` request with ``payload``, as read before the worker
+    checks it (either may be of any JSON type, or None when absent); None for another
+    queryable, no payload, or one that is no JSON object."""
     if name != "mission" or not payload or len(payload) > MAX_PAYLOAD:
-        return False
+        return None
     try:
         request = _DECODE_REQUEST(payload.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError):
-        return False
-    command = request.get("command") if isinstance(request, dict) else None
-    return isinstance(command, str) and command in URGENT_COMMANDS
+        return None
+    return (request.get("command"), request.get("vehicle")) if isinstance(request, dict) else None
+
+
+def is_urgent(name: str, payload: bytes) -> bool:
+    """Whether a request with ``payload`` is a mission stop or pause (URGENT_COMMANDS, no
+    vehicle named); anything else, a malformed request included (the worker refuses it in
+    its turn), is not."""
+    mission = mission_request(name, payload)
+    return mission is not None and isinstance(mission[0], str) and mission[0] in URGENT_COMMANDS \
+        and mission[1] is None

@@ -230,6 +230,7 @@ def test_the_requests_lane_is_bounded_with_places_kept_for_a_stop(tmp_path):
     ("mission", b'{"command": "status"}', False),
     ("mission", b"", False),
     ("config", b'{"command": "stop"}', False),
+    ("mission", b'{"command": "stop", "vehicle": 1}', False),   # refused by the worker: a vehicle only with resume
     # malformed: not urgent, refused by the worker in its turn; never an error on Zenoh's thread
     ("mission", b'{"command": ["stop"]}', False),
     ("mission", b'{"command": {"stop": 1}}', False),
