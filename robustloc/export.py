@@ -25,6 +25,7 @@ from robustloc.bridges import messages as m
 from robustloc.schemas import DIALECT, message_schema
 from robustloc.service.cli import warn_replayed
 from robustloc.service.core import estimate_message
+from robustloc.service.journal import check_creatable_dir, make_dir
 from robustloc.service.export import (
     estimate_rows,
     refuse_existing,
@@ -53,20 +54,23 @@ def register(sub: Any) -> None:
     p = sub.add_parser("export")
     p.add_argument("journal", help="journal file written by serve/demo")
     p.add_argument("--format", choices=FORMATS, required=True, help="csv, mcap or tum")
-    p.add_argument("--out", required=True, help="file to write (tum: FILE-vehicle-<id>.tum and FILE-source.tum "
-                                                "beside it, for --out FILE.tum; the source only at updates where it "
-                                                "is observable)")
+    p.add_argument("--out", required=True, help="file to write, its folder made if missing (tum: "
+                                                "FILE-vehicle-<id>.tum and FILE-source.tum beside it, for --out "
+                                                "FILE.tum; the source only at updates where it is observable)")
     p.add_argument("--config", help="service TOML file the journal was written with (noise model)")
     p.add_argument("--force", action="store_true", help="overwrite the output file(s) if they exist (else refused)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    folder = Path(args.out).parent   # made if missing, as every --out folder is, once the export can be written
+    check_creatable_dir(folder, "--out folder")
     replayed = replay_journal(args.journal, args.config)
     warn_replayed(replayed, args.config, args.journal, "export")
     events, timed = replayed.events, replayed.timed
     refuse_existing(tum_paths(args.out, tum_trajectories(timed)).values() if args.format == "tum" else [args.out],
                     args.force)
+    make_dir(folder, "--out folder")
     if args.format == "csv":
         write_csv(args.out, *estimate_rows(timed))
     elif args.format == "tum":

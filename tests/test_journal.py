@@ -512,6 +512,40 @@ def test_replay_and_export_read_a_journal_without_writing_to_it(tmp_path, capsys
     assert started == [] and path.read_bytes() == before
 
 
+def test_export_makes_the_folder_of_out_as_every_out_folder_is_and_only_when_it_writes(tmp_path, capsys):
+    """``export --out a/b/run.csv`` in a folder that does not exist makes it (as demo's and
+    compare's --out do) and writes every format there; a folder that cannot be made is one
+    line before the journal is read; an export refused (no journal) makes no folder."""
+    from robustloc.cli import main
+
+    rig = OneRover(tmp_path / "j.db")
+    try:
+        for _ in range(4):
+            rig.step()
+    finally:
+        rig.journal.close()
+    journal = str(tmp_path / "j.db")
+    for fmt in ("csv", "mcap", "tum"):
+        out = tmp_path / "new" / fmt / "deeper" / f"run.{fmt}"
+        assert main(["export", journal, "--format", fmt, "--out", str(out)]) == 0, capsys.readouterr().err
+        written = sorted(p.name for p in out.parent.iterdir())
+        assert written == (["run-vehicle-1.tum"] if fmt == "tum" else [out.name]), written
+        assert all((out.parent / n).stat().st_size > 0 for n in written)
+    capsys.readouterr()
+    (tmp_path / "plain").write_text("keep\n")   # a file where a folder would go
+    assert main(["export", journal, "--format", "csv", "--out", str(tmp_path / "plain" / "sub" / "e.csv")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"robustloc export: error: cannot create the --out folder {tmp_path / 'plain' / 'sub'}: "
+                   f"{tmp_path / 'plain'} is in the way (not a writable directory)"], err
+    assert (tmp_path / "plain").read_text() == "keep\n"
+    # refused: nothing made on the way to it
+    (tmp_path / "nojournal.db").write_bytes(b"")
+    assert main(["export", str(tmp_path / "nojournal.db"), "--format", "csv",
+                 "--out", str(tmp_path / "never" / "e.csv")]) == 1
+    assert "not a robustloc journal" in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()
+
+
 def test_a_lock_file_that_cannot_be_written_is_one_line_and_no_lock_is_kept(tmp_path):
     """Every OSError of taking the single-writer lock is a ConfigError: here its write
     fails with ENOSPC for real (the lock file is /dev/full); its descriptor is closed
