@@ -547,7 +547,10 @@ class VehicleState:
     def restore_arrival(self, arrived: float, now: float) -> None:
         """A journaled takeover says it had arrived at its restored target, at vehicle clock s
         ``arrived``: it awaits the step's bearing again, as the live service's vehicle does
-        (a bearing taken by :attr:`operator_since` completes the step, :meth:`completes_step`)."""
+        (a bearing taken by :attr:`operator_since` completes the step, :meth:`completes_step`).
+        Its :attr:`arrival_wall` is ``now``, the restart's clock, not the arrival's: the bearing
+        timeout, its one reader, is judged only on a ready link, which an operator's vehicle
+        never has, and the hand-back gives the step up, so no timeout counts from it."""
         if self.phase == Phase.MOVING and self.target is not None:
             self.phase, self.arrival_time, self.arrival_wall, self.plan_time = \
                 Phase.AWAITING_BEARING, arrived, now, None

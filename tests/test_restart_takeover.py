@@ -14,6 +14,7 @@ import math
 import sqlite3
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.bridges.autopilot import GUIDED, MANUAL
 from robustloc.bridges.messages import Bearing
@@ -295,6 +296,62 @@ def test_a_takeover_that_looked_like_a_boot_is_restored_at_its_heartbeat(tmp_pat
                 rig.core.tick(rig.now)
             assert _last_bearing(again) == _last_bearing(live)
             assert _last_bearing(live)["completes_step"] is completes
+            assert _shown(again) == _shown(live)
+        finally:
+            again.journal.close()
+    finally:
+        live.journal.close()
+
+
+def test_a_takeover_that_leaves_it_guided_and_armed_never_times_out_its_steps_bearing(tmp_path):
+    """Another station's "fly to here" (SET_POSITION_TARGET_LOCAL_NED on its command key) while
+    the vehicle awaits the step's bearing: it stays GUIDED and armed, but its link is no longer
+    the service's ready one (an operator's vehicle is never made ready), so the periodic tick's
+    "no bearing ... after arrival: re-planning" is not reached live, where bearing_timeout would
+    count from the arrival, nor after a restart, where the restored arrival's clock is the
+    restart's: ticked past both, the vehicle still awaits the step's bearing, nothing is sent
+    or re-planned, and the step's bearing delivered late completes the step in both."""
+    timeout = 2.0
+    (tmp_path / "live").mkdir()
+    live = Rovers(tmp_path / "live", vehicles=(1,), bearing_timeout=timeout)
+    try:
+        for _ in range(30):
+            live.step(1)
+        vs_live = live.core.vehicles[1]
+        live.t_ms[1] += 100
+        live.now += 0.05
+        live.position(1)   # at the target
+        assert vs_live.phase == "awaiting-bearing"
+        arrived, arrived_wall = live.t_ms[1] / 1000, live.now
+        station = mavlink2.MAVLink(None, 255, 190)
+        x, y = live.pos[1]
+        goto = station.set_position_target_local_ned_encode(0, 1, 1, 1, 3580, x + 3.0, y, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        live.core.handle_other_station(1, mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(goto.pack(station)))[0])
+        assert vs_live.control == "paused-by-operator" and vs_live.link == "configuring", vs_live.control_reason
+        _heard(live, 1, GUIDED, True, seconds=1.5)   # its operator's, in GUIDED and armed
+        again = _killed_copy(live, tmp_path)
+        try:
+            vs_again = again.core.vehicles[1]
+            assert (vs_again.control, vs_again.phase) == ("paused-by-operator", "awaiting-bearing")
+            restarted = again.now
+            rigs = (live, again)
+            sent = {id(r): len(r.out.sent) for r in rigs}
+            for rig in rigs:
+                _heard(rig, 1, GUIDED, True, seconds=2 * timeout)
+            assert live.now - arrived_wall > again.now - restarted > timeout   # past both clocks' timeout
+            for rig in rigs:
+                vs = rig.core.vehicles[1]
+                assert (vs.control, vs.link, vs.phase) == ("paused-by-operator", "configuring", "awaiting-bearing")
+                assert vs.mode == GUIDED and vs.armed
+                assert not [r for r in rig.core.rejections if "after arrival" in r.reason], list(rig.core.rejections)
+                assert rig.out.sent[sent[id(rig)]:] == []
+            payload = _bearing(live, arrived, vs_live.belief_at(arrived))
+            steps = vs_live.steps
+            for rig in rigs:
+                rig.core.handle_bearing_payload(1, payload, rig.now)
+                rig.core.tick(rig.now)
+                assert rig.core.vehicles[1].steps == steps + 1 and rig.core.vehicles[1].phase == "idle"
+            assert _last_bearing(again) == _last_bearing(live) and _last_bearing(live)["completes_step"]
             assert _shown(again) == _shown(live)
         finally:
             again.journal.close()
