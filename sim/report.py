@@ -9,7 +9,8 @@ headings in rad):
   order-statistic one, :func:`robustloc.sim.stats.quantile_ci`, null ends where the runs cannot
   bound it, a 95th percentile's upper end below 72 runs; a mean's, the final distance's and
   NEES's the studentized bootstrap, :func:`robustloc.sim.stats.mean_ci`), ``divergent_runs`` (final error > 0.5 x
-  the initial range, i.e. 0.5 m in paper-2016, or no estimate), mean final distance to the
+  the larger of the initial range and the step, i.e. 0.5 m in paper-2016, or no estimate:
+  :func:`divergence_threshold`), mean final distance to the
   source (a fleet's: each run's mean over its vehicles; its initial range is their mean), ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step with the
   known-position CRLB (runs.csv's ``crlb``) over the runs whose source is observable at the
   last step only (``observable_runs``; ``crlb_runs`` / ``graph_bound_runs``: those with the
@@ -59,6 +60,9 @@ CHI2_2_95 = chi2_even_quantile(0.95, 2)   # 95 % quantile of chi^2 with 2 dof, 5
 ALPHA = 0.05
 #: accuracy levels of "steps to reach", as fractions of the initial range
 ACCURACY_LEVELS = (0.05, 0.02)
+#: a run is divergent when its final error exceeds this fraction of the problem's length scale
+#: (:func:`divergence_threshold`): the paper's 0.5 x the initial range
+DIVERGENCE_FRACTION = 0.5
 #: the uncertainty-aware families (the paper's proposal and its extensions)
 AWARE_FAMILIES = ("uncertainty", "posterior", "lookahead", "expected", "adaptive", "paper")
 #: rules checked for the paper's spiral (Fig. 1a) and for its error claim (Fig. 1b)
@@ -69,6 +73,16 @@ ERROR_CLAIM_RULES = ("uncertainty-d", "paper-uncertainty-d")
 # ----------------------------------------------------------------------------------------------
 # Statistics
 # ----------------------------------------------------------------------------------------------
+
+def divergence_threshold(initial_range: float, step: float) -> float:
+    """m: the final error above which a run is divergent, DIVERGENCE_FRACTION x the larger of
+    the initial range and the step (m both). The paper's 0.5 x the initial range where the
+    source is a step or more away (paper-2016: 0.5 m); with it nearer, the robot's first step
+    takes it about a step from the source, so the bearings are taken from a step's distance
+    and their errors place the source to a fraction of a step, not of the start range (near-1um:
+    0.5 x 1 um would call every run divergent that ends 0.2 mm off)."""
+    return DIVERGENCE_FRACTION * max(initial_range, step)
+
 
 def checkpoints(steps: int) -> tuple[int, int, int]:
     """Report steps: (steps/3, 2 steps/3, steps) rounded; (40, 80, 120) for 120 steps."""
@@ -124,7 +138,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     """
     scn = config.scenario
     initial_range = scn.initial_range   # the vehicles' mean
-    threshold = 0.5 * initial_range
+    threshold = divergence_threshold(initial_range, scn.step)
     cps = checkpoints(config.steps)
     data = arrays(results, config.strategies, config.runs, config.steps)
     seconds = {s: [] for s in config.strategies}
@@ -698,7 +712,10 @@ def markdown(summary: dict, command: str) -> str:
               f"{summary['machine']} (1-min load average {summary['load_average_1min_at_end']} at the end; "
               f"CPU time of the runs {summary['cpu_seconds']:.1f} s)."), "",
              (f"Errors in m (initial range {summary['initial_range']:.3g} m). Divergent = final error > "
-              f"{summary['divergence_threshold']:.3g} m or no estimate. Brackets: 95 % CI over runs (a median's and a 95th "
+              f"{summary['divergence_threshold']:.3g} m"
+              + (f" ({DIVERGENCE_FRACTION:g} x the step, {summary['step']:g} m: the source is within a step of the start)"
+                 if summary["step"] > summary["initial_range"] else "")
+              + " or no estimate. Brackets: 95 % CI over runs (a median's and a 95th "
               "percentile's the order-statistic one, distribution-free; a mean's the studentized bootstrap)"
               + (f" (none, –, with fewer than {MIN_CI_RUNS} runs: the range of n runs covers their median with "
                  "probability 1 − 2^(1−n), below 95 %)" if summary["runs"] < MIN_CI_RUNS else "")

@@ -3,6 +3,7 @@ one of the strategies or none; --quiet; figures over missing estimates; scenario
 
 from __future__ import annotations
 
+import csv
 import json
 import logging
 import math
@@ -10,6 +11,7 @@ import re
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -836,3 +838,39 @@ def test_a_95th_percentile_of_4_runs_has_only_a_lower_end_and_says_so(tmp_path):
     mean_cell, p95_cell = row.split(" | ")[4:6]
     assert mean_cell.endswith("[–, –]") and re.fullmatch(r"\d\.\d+ \[\d\.\d+, ∞\]", p95_cell), row
     assert "the 95th percentile's has no upper end (∞) with fewer than 72 runs" in md
+
+
+def test_divergence_is_judged_against_a_step_when_the_source_is_nearer_than_one(tmp_path):
+    """Divergent = final error > 0.5 x max(initial range, step): the paper's 0.5 x the initial
+    range where the source is a step or more away, half a step where it is nearer (there the
+    first step takes the robot a step off, and 0.5 x 1 um called every run divergent that
+    ended a fraction of a millimetre off). Synthetic errors either side of half a step, then a
+    real comparison from 1 um."""
+    from types import SimpleNamespace
+
+    from robustloc.sim.report import divergence_threshold, markdown, summarise
+
+    assert divergence_threshold(1.0, 0.01) == 0.5            # paper-2016: unchanged
+    assert divergence_threshold(1.0, 10000.0) == 5000.0      # huge-step: half its 10 km step
+    near_file = str(Path(__file__).resolve().parents[1] / "examples/scenarios/edge/near-1um.toml")
+    near = load_scenario(near_file)
+    assert near.initial_range == pytest.approx(1e-6) and near.step == 0.01
+    errors = {"identification-d": [0.0049, 0.0051, 0.0002]}
+    results = _synthetic_results(near, last_errors=errors, observable={"identification-d": [1, 1, 1]})
+    config = SimpleNamespace(scenario=near, strategies=("identification-d",), runs=3, steps=3, estimator="graph",
+                             seed=0, jobs=1, guard=True, candidates=360, baseline="identification-d")
+    summary = summarise(config, results, 1.0)
+    assert summary["divergence_threshold"] == pytest.approx(0.005)
+    assert summary["strategies"]["identification-d"]["divergent_runs"] == 1
+    assert "Divergent = final error > 0.005 m (0.5 x the step, 0.01 m: the source is within a step of the start)" \
+        in markdown(summary, "cmd")
+
+    res = compare(near_file, runs=2, steps=12,
+                  strategies="identification-d,straight", out=tmp_path / "o", figures=False)
+    with (tmp_path / "o" / "runs.csv").open() as fh:
+        last = [r for r in csv.DictReader(fh) if r["step"] == "12"]
+    for s in ("identification-d", "straight"):
+        final = np.array([float(r["error"]) for r in last if r["strategy"] == s])
+        assert len(final) == 2 and np.all(final > 0.5e-6)   # every run divergent by 0.5 x the initial range
+        assert res.summary["strategies"][s]["divergent_runs"] == int(np.sum(~np.isfinite(final) | (final > 0.005)))
+    assert res.summary["strategies"]["identification-d"]["divergent_runs"] < 2
