@@ -485,19 +485,24 @@ def test_replay_and_export_of_a_file_that_is_no_journal_are_one_line_and_leave_i
     assert path.read_bytes() == before and not (tmp_path / "out.csv").exists()
 
 
+def _four_steps_journal(path: Path) -> Path:
+    """A real journal at ``path`` of four steps of :class:`OneRover`, its writer closed."""
+    rig = OneRover(path)
+    try:
+        for _ in range(4):
+            rig.step()
+    finally:
+        rig.journal.close()
+    return path
+
+
 def test_replay_and_export_read_a_journal_without_writing_to_it(tmp_path, capsys, monkeypatch):
     """A real journal (its writer process closed): replay and export read every event and
     the file's bytes stay the same; no writer process is started for them."""
     from robustloc import cli
     from robustloc.service import journal as journal_module
 
-    rig = OneRover(tmp_path / "j.db")
-    try:
-        for _ in range(4):
-            rig.step()
-    finally:
-        rig.journal.close()
-    path = tmp_path / "j.db"
+    path = _four_steps_journal(tmp_path / "j.db")
     db = sqlite3.connect(path)
     n = db.execute("SELECT COUNT(*) FROM events").fetchone()[0]
     db.close()
@@ -518,13 +523,7 @@ def test_export_makes_the_folder_of_out_as_every_out_folder_is_and_only_when_it_
     line before the journal is read; an export refused (no journal) makes no folder."""
     from robustloc.cli import main
 
-    rig = OneRover(tmp_path / "j.db")
-    try:
-        for _ in range(4):
-            rig.step()
-    finally:
-        rig.journal.close()
-    journal = str(tmp_path / "j.db")
+    journal = str(_four_steps_journal(tmp_path / "j.db"))
     for fmt in ("csv", "mcap", "tum"):
         out = tmp_path / "new" / fmt / "deeper" / f"run.{fmt}"
         assert main(["export", journal, "--format", fmt, "--out", str(out)]) == 0, capsys.readouterr().err

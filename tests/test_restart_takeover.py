@@ -26,20 +26,26 @@ from test_restart_operator import SET_GUIDED, _heard, _modes_sent, rule_decision
 COUNTED = ("bearing.accepted", "odometry.accepted", "vehicle.resumed", "command.target", "command.target_resent")
 
 
-def _at_target_and_taken(tmp_path, steps: int = 30) -> tuple[Rovers, float]:
-    """The live service after ``steps`` steps (the source estimated: the rule plans): the
-    vehicle reports it is at its target (awaiting the step's bearing), then its operator's
-    MANUAL. Returns the rig and the vehicle clock s of the arrival."""
+def _at_target(tmp_path, steps: int = 30, **cfg) -> tuple[Rovers, float]:
+    """The live service (``cfg``: its settings) after ``steps`` steps (30: the source
+    estimated, the rule plans): the vehicle reports it is at its target, awaiting the step's
+    bearing. Returns the rig and the vehicle clock s of the arrival."""
     (tmp_path / "live").mkdir()
-    rig = Rovers(tmp_path / "live", vehicles=(1,))
+    rig = Rovers(tmp_path / "live", vehicles=(1,), **cfg)
     for _ in range(steps):
         rig.step(1)
-    vs = rig.core.vehicles[1]
     rig.t_ms[1] += 100
     rig.now += 0.05
     rig.position(1)   # at the target
-    assert vs.phase == "awaiting-bearing"
-    arrived = rig.t_ms[1] / 1000
+    assert rig.core.vehicles[1].phase == "awaiting-bearing"
+    return rig, rig.t_ms[1] / 1000
+
+
+def _at_target_and_taken(tmp_path, steps: int = 30) -> tuple[Rovers, float]:
+    """:func:`_at_target`, then its operator's MANUAL. Returns the rig and the vehicle clock s
+    of the arrival."""
+    rig, arrived = _at_target(tmp_path, steps)
+    vs = rig.core.vehicles[1]
     rig.heartbeat(1, MANUAL, True)
     assert vs.control == "paused-by-operator", vs.control_reason
     return rig, arrived
@@ -269,17 +275,9 @@ def test_a_takeover_that_looked_like_a_boot_is_restored_at_its_heartbeat(tmp_pat
     heartbeat (the journaled ``since``, not the sample that judged it). After a restart a
     bearing 0.25 s after that heartbeat completes no step, the step's own (at the arrival)
     does, as live."""
-    (tmp_path / "live").mkdir()
-    live = Rovers(tmp_path / "live", vehicles=(1,))
+    live, at = _at_target(tmp_path, steps=4)
     try:
-        for _ in range(4):
-            live.step(1)
         vs = live.core.vehicles[1]
-        live.t_ms[1] += 100
-        live.now += 0.05
-        live.position(1)   # at the target
-        assert vs.phase == "awaiting-bearing"
-        at = live.t_ms[1] / 1000
         live.now += 2.0
         live.heartbeat(1, MANUAL, False)
         live.t_ms[1] += 500
@@ -312,17 +310,9 @@ def test_a_takeover_that_leaves_it_guided_and_armed_never_times_out_its_steps_be
     restart's: ticked past both, the vehicle still awaits the step's bearing, nothing is sent
     or re-planned, and the step's bearing delivered late completes the step in both."""
     timeout = 2.0
-    (tmp_path / "live").mkdir()
-    live = Rovers(tmp_path / "live", vehicles=(1,), bearing_timeout=timeout)
+    live, arrived = _at_target(tmp_path, bearing_timeout=timeout)
     try:
-        for _ in range(30):
-            live.step(1)
-        vs_live = live.core.vehicles[1]
-        live.t_ms[1] += 100
-        live.now += 0.05
-        live.position(1)   # at the target
-        assert vs_live.phase == "awaiting-bearing"
-        arrived, arrived_wall = live.t_ms[1] / 1000, live.now
+        vs_live, arrived_wall = live.core.vehicles[1], live.now
         station = mavlink2.MAVLink(None, 255, 190)
         x, y = live.pos[1]
         goto = station.set_position_target_local_ned_encode(0, 1, 1, 1, 3580, x + 3.0, y, 0, 0, 0, 0, 0, 0, 0, 0, 0)
