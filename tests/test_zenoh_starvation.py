@@ -17,7 +17,7 @@ import threading
 import time
 
 import zenoh
-from conftest import open_zenoh_pair, query_json, wait_until, zenoh_config
+from conftest import open_zenoh_pair, query_json, wait_service_reachable, wait_until, zenoh_config
 
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
@@ -70,6 +70,8 @@ def test_a_slow_mavlink_handler_leaves_every_get_answered_and_every_zenoh_link_u
             svc._on_mavlink = slow   # the link's callback looks it up for each frame
             vehicle = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
             assert vehicle.wait_for_peer(10.0), "the service's link did not match the vehicle's"
+            for s in (pair.b, client):   # the premise: each session has learnt of the service's queryables
+                wait_service_reachable(s, config.prefix)
             sent = 0
 
             def stream() -> None:   # a rover's heartbeat at 1 Hz and its telemetry at RATE
