@@ -124,11 +124,15 @@ def query_json(session: zenoh.Session, key: str, payload: dict | None = None, ti
 REACH_TIMEOUT = 20.0
 
 
-def wait_service_reachable(session: zenoh.Session, prefix: str = "robustloc", timeout: float = 30.0) -> None:
-    """Until a read of the service's state answers over ``session``: a client's session
-    learns of a service's new queryables asynchronously, and a get before that gets no reply."""
-    key = f"{prefix}/service/state"
-    assert wait_until(lambda: [r for r in session.get(key, timeout=2.0) if r.ok], timeout), f"no reply on {key}"
+def wait_service_reachable(session: zenoh.Session, prefix: str = "robustloc", timeout: float = 30.0,
+                           names: tuple[str, ...] = ("state",)) -> None:
+    """Until a read of each of the service's queryables ``names`` (its state by default)
+    answers over ``session``: a client's session learns of a service's new queryables
+    asynchronously, each on its own, and a get before that gets no reply."""
+    for name in names:
+        key = f"{prefix}/service/{name}"
+        assert wait_until(lambda key=key: [r for r in session.get(key, timeout=2.0) if r.ok], timeout), \
+            f"no reply on {key}"
 
 
 def station_command(station, command: int, *params: float) -> None:

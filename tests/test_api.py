@@ -17,7 +17,7 @@ import time
 import numpy as np
 import zenoh
 import zenoh.ext
-from conftest import free_port, wait_until, zenoh_config
+from conftest import free_port, wait_service_reachable, wait_until, zenoh_config
 from test_service import Mission
 from test_sim_mavproxy import Lines
 
@@ -37,7 +37,9 @@ def test_get_returns_each_queryable_under_its_own_key_and_the_latest_estimate_an
     client = m.pair.b
     try:
         with Service(m.config, session=m.pair.a) as svc:
-            # before any step: the service keys answer, estimate and plan do not (nothing yet)
+            # before any step: the service keys answer, estimate and plan do not (nothing yet);
+            # once the client's session has learnt of the queryables (a get before that has no reply)
+            wait_service_reachable(client, names=keys.SERVICE_QUERYABLES)
             before = replies(client, "robustloc/**")
             assert sorted(before) == SERVICE_KEYS
             assert replies(client, keys.estimate("robustloc")) == {}
@@ -150,9 +152,7 @@ def test_a_payload_without_a_command_and_a_payload_to_a_read_are_refused_and_cha
             mission = keys.service_queryable("robustloc", "mission")
             # the client's session learns of the new queryables asynchronously: a get before that
             # has no reply (a read of each, answered, shows it has)
-            for name in ("mission", "health", "state"):
-                key = keys.service_queryable("robustloc", name)
-                assert wait_until(lambda key=key: [r for r in pair.b.get(key, timeout=2.0) if r.ok], 30), key
+            wait_service_reachable(pair.b, names=("mission", "health", "state"))
             for body in ({}, {"command": ""}, {"vehicle": 1}):
                 reply = query_json(pair.b, mission, body)
                 assert reply["ok"] is False and "mission request must be" in reply["error"], (body, reply)

@@ -223,6 +223,7 @@ def test_odd_gets_and_misdirected_requests_get_an_error_and_change_nothing(tmp_p
         with Service(config, session=pair.a) as svc:
             events = svc.core.journal.appended
             plan = keys.plan("robustloc")
+            wait_service_reachable(pair.b)   # a get before its session learns of the queryables has no reply
             for selector in (f"{plan}?vehicle=abc", f"{plan}?vehicle=999", f"{plan}?vehicle=-1", f"{plan}?vehicle=",
                              f"{plan}?vehicle=\u00b2", f"{plan}?vehicle=0001", f"{plan}?vehicle={'9' * 5000}"):
                 replies = list(pair.b.get(selector, timeout=5.0))

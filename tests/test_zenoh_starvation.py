@@ -71,7 +71,7 @@ def test_a_slow_mavlink_handler_leaves_every_get_answered_and_every_zenoh_link_u
             vehicle = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
             assert vehicle.wait_for_peer(10.0), "the service's link did not match the vehicle's"
             for s in (pair.b, client):   # the premise: each session has learnt of the service's queryables
-                wait_service_reachable(s, config.prefix)
+                wait_service_reachable(s, config.prefix, names=("health", "config"))
             sent = 0
 
             def stream() -> None:   # a rover's heartbeat at 1 Hz and its telemetry at RATE
