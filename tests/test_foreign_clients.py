@@ -314,7 +314,9 @@ def test_a_burst_of_bearings_does_not_lose_the_vehicles_heartbeat(tmp_path):
             for i in range(10_000):
                 pub.put(Bearing(vehicle=1, time=t, azimuth=1.0 + 1e-4 * i, frame="world", sigma=0.1,
                                 sensor="burst", seq=1 + i).to_bytes())
-            assert wait_until(lambda: c["bearing.accepted"] - accepted >= 10_000, 60), c["bearing.accepted"] - accepted
+            assert wait_until(lambda: c["bearing.accepted"] - accepted >= 10_000, 60), \
+                (c["bearing.accepted"] - accepted, c["rejected.bearing"],
+                 [r.reason for r in list(svc.core.rejections)[-2:]])
             drained = time.monotonic() - t0
             assert c["vehicle.heartbeat_lost"] == 0, f"drained in {drained:.1f} s"
             # degraded while it was behind on its input (no command started), ok once caught up
