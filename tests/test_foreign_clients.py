@@ -305,6 +305,9 @@ def test_a_burst_of_bearings_does_not_lose_the_vehicles_heartbeat(tmp_path):
         with Service(config, session=pair.a) as svc, sitl:
             assert wait_until(lambda: svc.core.vehicles[1].steps >= 2, 30), "the mission did not start"
             assert query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})["ok"]
+            # a step under way goes on to its end, the rover's bearing on arrival: the burst is stamped
+            # after it (older than it by more than reorder_window, the rest would be refused out of order)
+            assert wait_until(lambda: svc.core.vehicles[1].phase == "idle", 30), svc.core.vehicles[1].phase
             c = svc.core.counters
             accepted, t = c["bearing.accepted"], svc.core.vehicles[1].telemetry_time
             sensor = zenoh.open(zenoh_config(connect=(pair.endpoint,)))   # a sensor of its own, not the vehicle's link
