@@ -12,6 +12,8 @@
   waited-for children; pytest-xdist's workers' too) and each file's total (docs/testing.md).
 - the order files are handed to pytest-xdist's workers (``--dist loadfile`` with
   ``--no-loadscope-reorder``, as ``make test`` runs): FIRST, then most tests first.
+- ``sigint_not_ignored()``: children started inside take SIGINT as a terminal's Ctrl-C,
+  even where this process inherited it ignored (a background job of a script).
 - ``tmpfs(path, size)``: a real tmpfs mounted at ``path`` (a small or full disk); skips where
   mounts cannot be made. ``read_only_folder`` fixture: a folder to fill, then ``freeze()``
   to make it really read-only (a tmpfs remounted ro as root, ``chmod 0555`` otherwise).
@@ -24,6 +26,7 @@ import errno
 import json
 import os
 import shutil
+import signal
 import socket
 import sqlite3
 import subprocess
@@ -133,6 +136,23 @@ def wait_service_reachable(session: zenoh.Session, prefix: str = "robustloc", ti
         key = f"{prefix}/service/{name}"
         assert wait_until(lambda key=key: [r for r in session.get(key, timeout=2.0) if r.ok], timeout), \
             f"no reply on {key}"
+
+
+@contextlib.contextmanager
+def sigint_not_ignored() -> Iterator[None]:
+    """Children started inside take SIGINT as from a terminal's Ctrl-C (Python's
+    KeyboardInterrupt), even where this process inherited it ignored: a background job of a
+    non-interactive shell (``make test &`` in a script) ignores SIGINT, so do its children,
+    and Python then installs no KeyboardInterrupt. A handler, unlike SIG_IGN, is not
+    inherited across exec (the child starts with SIGINT's default)."""
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def station_command(station, command: int, *params: float) -> None:

@@ -23,7 +23,7 @@ import cv2
 import jsonschema
 import numpy as np
 import pytest
-from conftest import free_port, journal_event_count, query_json, wait_until
+from conftest import free_port, journal_event_count, query_json, sigint_not_ignored, wait_until
 from mcap.reader import make_reader
 from test_service import PAPER, Mission
 from test_sim_mavproxy import Lines
@@ -597,7 +597,8 @@ def test_demo_stopped_by_a_signal_leaves_a_complete_recording(tmp_path, sig, whe
     steps = "100000" if when == "mission" else "2"
     cmd = [sys.executable, "-m", "robustloc", "demo", "--quiet", "--steps", steps, "--out", str(out),
            "--foxglove-record", str(record)] + (["--foxglove", "0"] if when == "view stays" else [])
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    with sigint_not_ignored():   # Ctrl-C's signal reaches the demo as a terminal's would
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         lines = Lines(proc.stdout)
         if when == "mission":   # a few steps journaled: the mission is under way
