@@ -15,7 +15,8 @@ import pytest
 import zenoh
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from conftest import fill_disk, free_port, journal_event_count, open_zenoh_pair, tmpfs, wait_until, zenoh_config
+from conftest import (fill_disk, free_port, journal_event_count, open_zenoh_pair, tmpfs, wait_service_reachable,
+                      wait_until, zenoh_config)
 from robustloc.bridges import keys
 from robustloc.cli import main
 from robustloc.client import query
@@ -172,6 +173,7 @@ def test_a_request_the_stuck_worker_has_not_taken_expires_with_an_error(tmp_path
     pair = open_zenoh_pair()
     try:
         with Service(_config(tmp_path, "j.db"), session=pair.a) as svc:
+            wait_service_reachable(pair.b, names=("config",))   # or the gets below reach no queryable
             pid = svc.journal.writer_pid
             os.kill(pid, signal.SIGSTOP)
             try:
