@@ -223,6 +223,7 @@ def test_odd_gets_and_misdirected_requests_get_an_error_and_change_nothing(tmp_p
         with Service(config, session=pair.a) as svc:
             events = svc.core.journal.appended
             plan = keys.plan("robustloc")
+            wait_service_reachable(pair.b)   # a get before its session learns of the queryables has no reply
             for selector in (f"{plan}?vehicle=abc", f"{plan}?vehicle=999", f"{plan}?vehicle=-1", f"{plan}?vehicle=",
                              f"{plan}?vehicle=\u00b2", f"{plan}?vehicle=0001", f"{plan}?vehicle={'9' * 5000}"):
                 replies = list(pair.b.get(selector, timeout=5.0))
@@ -304,6 +305,9 @@ def test_a_burst_of_bearings_does_not_lose_the_vehicles_heartbeat(tmp_path):
         with Service(config, session=pair.a) as svc, sitl:
             assert wait_until(lambda: svc.core.vehicles[1].steps >= 2, 30), "the mission did not start"
             assert query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "pause"})["ok"]
+            # a step under way goes on to its end, the rover's bearing on arrival: the burst is stamped
+            # after it (older than it by more than reorder_window, the rest would be refused out of order)
+            assert wait_until(lambda: svc.core.vehicles[1].phase == "idle", 30), svc.core.vehicles[1].phase
             c = svc.core.counters
             accepted, t = c["bearing.accepted"], svc.core.vehicles[1].telemetry_time
             sensor = zenoh.open(zenoh_config(connect=(pair.endpoint,)))   # a sensor of its own, not the vehicle's link
@@ -313,7 +317,9 @@ def test_a_burst_of_bearings_does_not_lose_the_vehicles_heartbeat(tmp_path):
             for i in range(10_000):
                 pub.put(Bearing(vehicle=1, time=t, azimuth=1.0 + 1e-4 * i, frame="world", sigma=0.1,
                                 sensor="burst", seq=1 + i).to_bytes())
-            assert wait_until(lambda: c["bearing.accepted"] - accepted >= 10_000, 60), c["bearing.accepted"] - accepted
+            assert wait_until(lambda: c["bearing.accepted"] - accepted >= 10_000, 60), \
+                (c["bearing.accepted"] - accepted, c["rejected.bearing"],
+                 [r.reason for r in list(svc.core.rejections)[-2:]])
             drained = time.monotonic() - t0
             assert c["vehicle.heartbeat_lost"] == 0, f"drained in {drained:.1f} s"
             # degraded while it was behind on its input (no command started), ok once caught up
