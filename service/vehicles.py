@@ -37,7 +37,8 @@ the service restarted), and only when the vehicle's own words say it was its GCS
 station was heard driving it around the outage (:meth:`VehicleState.failsafe_evidence`): a
 station's HOLD made while the service heard nothing looks the same on the wire. Until the
 words come (at most ``heartbeat_timeout`` s of arrivals) nothing is sent; without them the
-human wins (:attr:`VehicleState.failsafe_wait`). Across
+human wins (:attr:`VehicleState.failsafe_wait`). One failsafe is taken back once: a failsafe's
+mode seen after that, in the window or not, is a new change (:attr:`VehicleState.failsafe_taken`). Across
 a restart the same rule holds: what the service left each vehicle in (ready, its own
 change, a reboot) is journaled as a ``control`` event with a ``link`` field, and the first
 heartbeat after the restart is judged against it (:attr:`VehicleState.left_as`); a takeover
@@ -397,6 +398,9 @@ class VehicleState:
     #: arrival clock s by which it must); nothing is sent meanwhile
     #: (:meth:`VehicleControl._judge_failsafe_wait`)
     failsafe_wait: tuple[str, float] | None = None
+    #: :attr:`back_wall` of the outage whose failsafe was taken back as the vehicle's own: the
+    #: window after it is spent (a failsafe's mode seen next in it is a new change, a pilot's)
+    failsafe_taken: float | None = None
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
     #: arrivals (clock s) of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
@@ -1243,13 +1247,18 @@ class VehicleControl:
             # vehicle's failsafe for the service's own lost link (FAILSAFE_MODES); a disarm or
             # a pilot's mode never is. "Just after" is between the two heartbeats' arrivals: a
             # worker that stalled, then took what queued meanwhile, does not bring a later
-            # mode change (an operator's HOLD) into the window
-            back = vs.back_wall is not None and arrived - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
+            # mode change (an operator's HOLD) into the window; once its failsafe was taken back the
+            # window is spent: Rover's GCS failsafe, cleared, does not come again while the service's
+            # heartbeat reaches it, so a failsafe's mode after that is a new change (a pilot's RC switch)
+            back = vs.back_wall is not None and vs.failsafe_taken != vs.back_wall \
+                and arrived - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
             # ... and only when the vehicle's own words say it was its GCS failsafe and no other
             # station was heard driving it (VehicleState.failsafe_evidence): a station's HOLD made
             # while the service heard nothing looks the same on the wire
             auto = back and vs.armed and vs.mode in FAILSAFE_MODES and self.config.auto_resume_after_own_failsafe
             said, why_not = vs.failsafe_evidence(self.config.heartbeat_timeout) if auto else (None, "")
+            if auto and said:
+                vs.failsafe_taken = vs.back_wall
             if not (auto and said):
                 where = ("" if not back else " while the service was down" if vs.back_after_restart
                          else " while its link was lost")
@@ -1507,7 +1516,7 @@ class VehicleControl:
         reason, due = vs.failsafe_wait
         said, why_not = vs.failsafe_evidence(self.config.heartbeat_timeout)
         if said and vs.gcs_failsafe_said <= due:
-            vs.failsafe_wait = None
+            vs.failsafe_wait, vs.failsafe_taken = None, vs.back_wall
             self.counters["vehicle.own_failsafe_said"] += 1
             log.info("vehicle %d said its GCS failsafe for the service's lost link: taken back "
                      "(auto_resume_after_own_failsafe)", vs.vehicle)

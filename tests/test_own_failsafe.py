@@ -185,3 +185,34 @@ def test_off_by_default_a_failsafe_said_is_still_the_operators(tmp_path):
         assert math.isfinite(vs.gcs_failsafe_said)
     finally:
         rig.journal.close()
+
+
+@pytest.mark.parametrize("words", ["GCS Failsafe", "GCS Failsafe Cleared"])
+def test_a_hold_after_its_failsafe_was_taken_back_is_the_humans(tmp_path, words):
+    """Its GCS failsafe said and taken back, the vehicle GUIDED again (the service's): a HOLD
+    a pilot makes next, still within 2 x heartbeat_timeout s of the link coming back (its RC
+    mode switch: no ack nor command the service hears), is a new change, not the failsafe
+    already taken back: the human's (before, the window and the words of the failsafe made it
+    the vehicle's own failsafe again, and GUIDED was sent over the pilot's HOLD)."""
+    rig = _lost(tmp_path)
+    try:
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        if words == "GCS Failsafe":   # recovered from the outage, before the heartbeat in HOLD
+            _say(rig, words)
+        _back(rig, HOLD, 0.5)
+        if words == "GCS Failsafe Cleared":   # once the service's heartbeat reaches it again
+            _say(rig, words)
+        _back(rig, HOLD, 0.5)
+        assert vs.control == "service" and GUIDED in _set_modes(rig, n)
+        _back(rig, GUIDED, 1.0)   # its GUIDED shows: the service's again
+        assert (vs.control, vs.link) == ("service", "ready"), (vs.control, vs.link)
+        assert rig.now - vs.back_wall < 2.0 * rig.config.heartbeat_timeout   # the premise: still in the window
+        sent = len(rig.out.sent)
+        _back(rig, HOLD, 1.0)   # the pilot's HOLD
+        assert vs.control == "paused-by-operator", vs.control_reason
+        assert vs.control_reason == "left GUIDED/armed (mode 4, armed True) without a command of the service", \
+            vs.control_reason   # made after the link came back, and no failsafe's mode of the outage
+        assert GUIDED not in _set_modes(rig, sent)
+        assert rig.core.counters["vehicle.paused_by_operator"] == 1
+    finally:
+        rig.journal.close()
