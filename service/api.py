@@ -271,9 +271,10 @@ class ServiceApi:
     def _resume_vehicle_request(self, vs: Any, now: float) -> bool:
         """``{"command": "resume", "vehicle": N}``: vehicle N alone goes on with the running
         mission (the others and the mission's state are untouched); ConfigError if the
-        mission is not running or the vehicle rebooted. True if it was its operator's or
-        held for want of bearings; one the service already drives is left as it is (its
-        target is out: nothing is sent)."""
+        mission is not running or the vehicle rebooted. True if it was its operator's, awaited
+        its failsafe's words (:attr:`VehicleState.failsafe_wait`: the operator has said it is
+        the service's) or was held for want of bearings; one the service already drives is
+        left as it is (its target is out: nothing is sent)."""
         v = vs.vehicle
         why = None
         if vs.phase == Phase.OUT:
@@ -289,6 +290,9 @@ class ServiceApi:
         released = vs.control == Control.OPERATOR
         if released:   # configured again: once ready, it goes on from there (_configure)
             self.release_operator(vs, now, f"resume request for vehicle {v}")
+        elif vs.failsafe_wait is not None:   # the operator says whose it is: no wait for its words
+            released = True
+            self.end_failsafe_wait(vs, now, f"resume request for vehicle {v}")
         unheld = self._unhold_on_request(vs, "resume")
         if unheld and not released and vs.link == Link.READY:
             self._resume_vehicle(vs, now)

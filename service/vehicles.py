@@ -1529,6 +1529,18 @@ class VehicleControl:
         self._operator_takeover(vs, reason + (why_not or NO_FAILSAFE_WORDS))
         return True
 
+    def end_failsafe_wait(self, vs: VehicleState, now: float, reason: str) -> None:
+        """The operator hands ``vs`` to the service while its failsafe's words are awaited
+        (:attr:`VehicleState.failsafe_wait`; a resume naming it): the wait ends as if they had
+        come (nothing is left to judge), counted, and the vehicle is configured (GUIDED, armed)."""
+        vs.failsafe_wait, vs.failsafe_taken = None, vs.back_wall
+        self.counters["vehicle.failsafe_wait_resumed"] += 1
+        log.info("vehicle %d: %s while the words of its failsafe were awaited: the service's, configured again",
+                 vs.vehicle, reason)
+        vs.last_command_wall, vs.configure_commands = -math.inf, 0
+        if vs.link == Link.CONFIGURING:
+            self._configure(vs, now)
+
     def _report_gate_open(self, vs: VehicleState, now: float) -> bool:
         """No wait for the vehicle's reported destination (:attr:`VehicleState.report_gate`)
         holds its targets back: none was set, or its time ran out without the report (then

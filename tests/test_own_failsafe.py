@@ -216,3 +216,31 @@ def test_a_hold_after_its_failsafe_was_taken_back_is_the_humans(tmp_path, words)
         assert rig.core.counters["vehicle.paused_by_operator"] == 1
     finally:
         rig.journal.close()
+
+
+def test_a_resume_of_the_vehicle_while_its_words_are_awaited_hands_it_to_the_service(tmp_path):
+    """``{"command": "resume", "vehicle": 1}`` while its failsafe's words are awaited: the
+    operator says it is the service's, so the wait ends and it is configured (before, the reply
+    said "already running", nothing was done, and once the wait ran out the vehicle was paused
+    by its operator, the reason asking for the very resume that had been sent). The mission's
+    resume, naming no vehicle, leaves the wait alone."""
+    rig = _lost(tmp_path)
+    try:
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        _back(rig, HOLD, 1.0)
+        assert vs.failsafe_wait is not None and rig.out.sent[n:] == []
+        mission = rig.core.request("mission", b'{"command": "resume"}')
+        assert mission["ok"] and mission["mission"]["note"] == "already running", mission
+        assert vs.failsafe_wait is not None and rig.out.sent[n:] == []
+        reply = rig.core.request("mission", b'{"command": "resume", "vehicle": 1}')
+        assert reply["ok"] and "note" not in reply["mission"], reply
+        assert vs.failsafe_wait is None and GUIDED in _set_modes(rig, n)
+        assert rig.core.counters["vehicle.failsafe_wait_resumed"] == 1
+        _back(rig, HOLD, rig.config.heartbeat_timeout + 1.0)   # past the wait's end, no word
+        assert vs.control == "service", vs.control_reason
+        _back(rig, GUIDED, 1.0)
+        assert (vs.control, vs.link) == ("service", "ready")
+        assert rig.core.counters["vehicle.paused_by_operator"] == 0
+        assert rig.core.counters.get("vehicle.failsafe_unsaid", 0) == 0
+    finally:
+        rig.journal.close()
