@@ -22,9 +22,8 @@ import time
 
 import pytest
 from conftest import query_json, wait_until
-from test_backlog import open_pair
 from test_faults_reboot import Rovers
-from test_link_backlog import SlowConsumer
+from test_link_backlog import SlowConsumer, held_link_service
 
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
@@ -94,30 +93,17 @@ class Request:
 @pytest.fixture
 def rig(tmp_path, request):
     grace = getattr(request, "param", 6.0)
-    pair = open_pair()
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
                            heartbeat_timeout=3.0, backlog_grace=grace)
-    autopilot = None
-    try:
-        with Service(config, session=pair.a) as svc:
-            consumer = SlowConsumer(svc.links[1])
-            autopilot = Autopilot(pair)
-            vs = svc.core.vehicles[1]
-            assert wait_until(lambda: vs.link == "ready", 20), vs.link
-            assert query_json(pair.b, MISSION, {"command": "start"})["ok"]
-            assert vs.control == "service"
-            autopilot.mode = MANUAL   # the operator takes it
-            assert wait_until(lambda: vs.control == "paused-by-operator" and vs.mode == MANUAL, 10), \
-                repr((vs.control, vs.mode))
-            try:
-                yield svc, consumer, autopilot, pair
-            finally:
-                consumer.resume()   # let the link's thread go before the service stops
-    finally:
-        if autopilot is not None:
-            autopilot.close()
-        pair.b.close()
-        pair.a.close()
+    with held_link_service(config, Autopilot) as (svc, consumer, autopilot, pair):
+        vs = svc.core.vehicles[1]
+        assert wait_until(lambda: vs.link == "ready", 20), vs.link
+        assert query_json(pair.b, MISSION, {"command": "start"})["ok"]
+        assert vs.control == "service"
+        autopilot.mode = MANUAL   # the operator takes it
+        assert wait_until(lambda: vs.control == "paused-by-operator" and vs.mode == MANUAL, 10), \
+            repr((vs.control, vs.mode))
+        yield svc, consumer, autopilot, pair
 
 
 def _held(svc: Service, consumer: SlowConsumer, autopilot: Autopilot) -> None:

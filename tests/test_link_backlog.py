@@ -13,6 +13,7 @@ for the worker's queue).
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -97,20 +98,19 @@ def _stick(svc: Service, consumer: SlowConsumer) -> None:
     assert wait_until(lambda: link.backlog["queued"] >= 2, 10), link.backlog
 
 
-@pytest.fixture
-def rig(tmp_path):
+@contextlib.contextmanager
+def held_link_service(config: ServiceConfig, autopilot_class=None):
+    """A service on a fresh Zenoh pair, a :class:`SlowConsumer` on vehicle 1's link and an
+    autopilot (``autopilot_class``, default this file's) on the pair's other session; the
+    link's thread is let go before the service stops. Yields (service, consumer, autopilot, pair)."""
     pair = open_pair()
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
-                           heartbeat_timeout=TIMEOUT, backlog_grace=GRACE)
     autopilot = None
     try:
         with Service(config, session=pair.a) as svc:
             consumer = SlowConsumer(svc.links[1])
-            autopilot = Autopilot(pair)
-            vs = svc.core.vehicles[1]
-            assert wait_until(lambda: vs.hb_wall is not None and vs.link not in ("waiting", "lost"), 20), vs.link
+            autopilot = (autopilot_class or Autopilot)(pair)
             try:
-                yield svc, consumer, autopilot
+                yield svc, consumer, autopilot, pair
             finally:
                 consumer.resume()   # let the link's thread go before the service stops
     finally:
@@ -118,6 +118,16 @@ def rig(tmp_path):
             autopilot.close()
         pair.b.close()
         pair.a.close()
+
+
+@pytest.fixture
+def rig(tmp_path):
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
+                           heartbeat_timeout=TIMEOUT, backlog_grace=GRACE)
+    with held_link_service(config) as (svc, consumer, autopilot, _pair):
+        vs = svc.core.vehicles[1]
+        assert wait_until(lambda: vs.hb_wall is not None and vs.link not in ("waiting", "lost"), 20), vs.link
+        yield svc, consumer, autopilot
 
 
 def test_a_stuck_link_thread_keeps_a_vehicle_whose_heartbeats_keep_arriving(rig):
