@@ -267,13 +267,24 @@ class Scenario(MissionModel):
         return np.array(self.start, dtype=float)
 
 
+def _toml_string(s: str) -> str:
+    """A TOML basic string: ``"`` and ``\\`` escaped, the control characters (and DEL) as
+    ``\\uXXXX``, the rest as it is (JSON's ``\\ud83d\\ude00`` surrogate pairs are no TOML)."""
+    return '"' + "".join(f"\\{c}" if c in '"\\' else f"\\u{ord(c):04x}" if ord(c) < 0x20 or ord(c) == 0x7F else c
+                         for c in s) + '"'
+
+
 def _toml_value(v) -> str:
-    """A TOML value of a scenario key: JSON's strings, numbers and arrays are TOML's too; a
-    vehicle's table inline."""
+    """A TOML value of a scenario key: JSON's numbers and arrays are TOML's too; a string
+    :func:`_toml_string`; a vehicle's table inline."""
+    if isinstance(v, str):
+        return _toml_string(v)
+    if isinstance(v, list):
+        if v and isinstance(v[0], dict):
+            return "[\n" + "".join(f"  {_toml_value(x)},\n" for x in v) + "]"
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
         return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    if isinstance(v, list) and v and isinstance(v[0], dict):
-        return "[\n" + "".join(f"  {_toml_value(x)},\n" for x in v) + "]"
     return json.dumps(v)
 
 

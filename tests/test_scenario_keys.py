@@ -74,3 +74,15 @@ def test_the_summary_records_the_problem_and_its_text_reruns_the_same_runs(tmp_p
     assert cli_main(["compare", "--scenario", str(again), *flags, "--out", str(tmp_path / "second")]) == 0
     for name in ("runs.csv", "paths.csv"):
         assert (tmp_path / "second" / name).read_bytes() == (tmp_path / "first" / name).read_bytes()
+
+
+@pytest.mark.parametrize("name", ["a \U0001F600 beyond the BMP", "DEL \\u007f, tab \\t, bell \\u0007", "back\\\\slash"])
+def test_a_name_any_toml_string_can_hold_is_written_as_one_the_loader_reads(tmp_path, name):
+    """A name beyond the BMP (JSON writes a surrogate pair, which TOML refuses) or with a
+    control character comes back the same."""
+    own = tmp_path / "own.toml"
+    own.write_text(f'name = "{name}"\nsteps = 3\n', encoding="utf-8")
+    scenario = load_scenario(own)
+    again = tmp_path / "again.toml"
+    again.write_text(scenario_toml(scenario.file_keys()), encoding="utf-8")
+    assert load_scenario(again) == scenario
