@@ -7,7 +7,8 @@ of ``graphs.policy.Rule.horizon`` bearings set to each of ``--horizons`` in turn
 (``RunSpec.horizon``; a diagnostic: a rule name fixes the horizon everywhere else), paired run by run with
 identification-d under the same noise (``sim.compare_run.simulate_run``, seed ``[seed, run]``).
 One JSON line per horizon: the median per-run error ratio at the last step with its
-order-statistic 95 % CI, the win rate, divergent runs (final error > 0.5 m), the mean NEES and the
+order-statistic 95 % CI, the win rate, divergent runs (final error > 0.5 m,
+``sim.report.divergence_threshold`` of paper-2016), the mean NEES and the
 mean final distance to the source, m (the initial range is 1 m).
 """
 
@@ -23,6 +24,7 @@ import numpy as np
 from robustloc.errors import RobustlocError
 from robustloc.graphs import policy
 from robustloc.sim.compare_run import COLUMNS, RunSpec, simulate_run
+from robustloc.sim.report import divergence_threshold
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.stats import paired_comparison
 
@@ -52,6 +54,7 @@ def main(argv=None) -> int:
     scn = load_scenario("paper-2016")
     base = np.array([final(RunSpec(scn, "identification-d", "graph", i, args.seed, args.steps, False))[0]
                      for i in range(args.runs)])
+    threshold = divergence_threshold(scn.initial_range, scn.step)   # as the comparison counts "divergent"
     for h in horizons:
         rng = np.random.default_rng(0)      # each horizon's bootstrap its own: a row does not depend on the order
         res = np.array([final(RunSpec(scn, args.rule, "graph", i, args.seed, args.steps, False, horizon=h))
@@ -62,7 +65,7 @@ def main(argv=None) -> int:
                           "median_ratio": round(p["median_ratio"], 3),
                           "median_ratio_ci": [round(v, 3) for v in p["median_ratio_ci"]],
                           "win_rate": round(p["win_rate"], 3),
-                          "divergent": int(np.sum(~np.isfinite(res[:, 0]) | (res[:, 0] > 0.5))),
+                          "divergent": int(np.sum(~np.isfinite(res[:, 0]) | (res[:, 0] > threshold))),
                           "nees": round(float(np.mean(nees)), 2) if nees.size else math.nan,
                           "final_distance": round(float(np.mean(res[:, 2])), 3)}), flush=True)
     return 0

@@ -10,7 +10,8 @@ noise in both, so runs pair across directories; a rule the guard binds is named
 - paired ratio to the baseline's final error: median, with its order-statistic 95 % CI (``stats.median_ci``, as the comparison's);
 - win rate (final error below the baseline's in the same run) with the exact two-sided
   sign-test p-value (ties left out);
-- divergent runs (final error > 0.5 x initial range, or no estimate) with the exact
+- divergent runs (final error above summary.json's ``divergence_threshold``, 0.5 x the larger of
+  the initial range and the step as ``robustloc compare`` counts them, or no estimate) with the exact
   one-sided 95 % upper bound on the divergence rate (Clopper-Pearson; 3/n for 0 of n);
 - the closest approach to the true source over the whole run: minimum over runs, 5th
   percentile, and the count of runs closer than 10 steps (the guard's standoff floor);
@@ -34,6 +35,7 @@ import numpy as np
 
 from robustloc.errors import RobustlocError
 from robustloc.graphs.policy import UNGUARDED_FAMILIES, parse_rule
+from robustloc.sim.report import divergence_threshold
 from robustloc.sim.stats import median_ci
 from robustloc.sim.scenarios import load_scenario
 
@@ -92,6 +94,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     data: dict[str, dict] = {}
     step = args.step
+    threshold = None
     first = None
     for d in args.dirs:
         try:
@@ -107,6 +110,8 @@ def main(argv=None) -> int:
             raise SystemExit(f"{d}: {said(summary)}, not the first directory's {said(first)}: its runs do not pair")
         if step is None:
             step = summary.get("step")
+        if threshold is None:             # the comparison's own (the same scenario in every directory)
+            threshold = summary.get("divergence_threshold")
         if step is None:                  # a summary.json written before it recorded the step
             try:
                 step = load_scenario(summary["scenario"]).step
@@ -131,7 +136,8 @@ def main(argv=None) -> int:
         ratio = err / base["error"]
         lo, hi = median_ci(ratio, rng)
         wins, ties = int(np.sum(err < base["error"])), int(np.sum(err == base["error"]))
-        div = int(np.sum(~np.isfinite(v["error"]) | (v["error"] > 0.5 * v["range0"])))
+        limit = threshold if threshold is not None else np.array([divergence_threshold(r, step) for r in v["range0"]])
+        div = int(np.sum(~np.isfinite(v["error"]) | (v["error"] > limit)))
         near = v["closest"] < STANDOFF_STEPS * step
         close = int(np.sum(near))
         blind = int(np.sum(near & ~(v["error_at_closest"] < v["closest"])))

@@ -132,3 +132,27 @@ def test_horizon_benchmark_refuses_a_horizon_its_rule_cannot_take(args):
                        timeout=60)
     assert p.returncode == 2 and p.stdout == "" and "Traceback" not in p.stderr
     assert p.stderr.strip().splitlines()[-1].startswith("horizon.py: error: --rule")
+
+
+#: a fleet whose second vehicle starts 4 m off a source 1 m from the first: the comparison's
+#: initial range is their mean (2.5 m: "divergent" above 1.25 m), vehicle 1's distance 1 m
+TWO_RANGES = """\
+name = "two-ranges"
+source = [0.0, 1.0]
+vehicles = [{start = [0.0, 5.0]}]
+"""
+
+
+def test_no_guard_counts_divergent_runs_as_the_comparison_does(tmp_path):
+    from robustloc.sim.compare import compare
+
+    (tmp_path / "two.toml").write_text(TWO_RANGES)
+    compare(str(tmp_path / "two.toml"), runs=6, steps=4, strategies="identification-d,straight", figures=False,
+            out=tmp_path / "out")
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    p = subprocess.run([sys.executable, str(BENCHMARKS / "no_guard.py"), str(tmp_path / "out")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    counted = {cells[0]: int(cells[3].split("/")[0]) for cells in
+               (line.strip("| ").split(" | ") for line in p.stdout.splitlines()[2:])}
+    assert counted == {s: e["divergent_runs"] for s, e in summary["strategies"].items()}
