@@ -25,6 +25,7 @@ import argparse
 import json
 import logging
 import math
+import shlex
 import signal
 import socket
 import sys
@@ -254,12 +255,22 @@ def run_demo_mission(opts: DemoOptions, view: FoxgloveView | None = None) -> Dem
 
 
 def demo_command(opts: DemoOptions) -> str:
-    """The command the figure names: this process's own when it is ``robustloc demo``, else
-    the demo command that runs ``opts``."""
-    if sys.argv[1:2] == ["demo"]:
-        return "robustloc demo " + " ".join(sys.argv[2:])
-    return (f"robustloc demo --scenario {opts.scenario} --criterion {opts.criterion} --steps {opts.steps} "
-            f"--seed {opts.seed} --out {opts.out}")
+    """The command the figure names: this process's own when it is ``robustloc demo`` (after
+    a global ``-v``), else the demo command that runs ``opts`` (each option off its default,
+    ``--steps`` the run's); quoted for a shell either way."""
+    argv = sys.argv[1:]
+    if "demo" in argv and all(a.startswith("-") for a in argv[:argv.index("demo")]):
+        return shlex.join(["robustloc", "demo", *argv[argv.index("demo") + 1:]])
+    base = DemoOptions()
+    flags = [("--scenario", opts.scenario != base.scenario, opts.scenario),
+             ("--criterion", opts.criterion != base.criterion, opts.criterion),
+             ("--steps", opts.steps is not None, opts.steps), ("--seed", opts.seed != base.seed, opts.seed),
+             ("--candidates", opts.candidates != base.candidates, opts.candidates),
+             ("--estimator", opts.estimator != base.estimator, opts.estimator),
+             ("--timeout", opts.timeout != base.timeout, f"{opts.timeout:g}")]
+    words = ["robustloc", "demo", *(w for flag, used, v in flags if used for w in (flag, str(v))),
+             *(["--camera"] if opts.camera else []), *([] if opts.guard else ["--no-guard"]), "--out", str(opts.out)]
+    return shlex.join(words)
 
 
 #: the paths' colours: matplotlib's cycle without the estimate's (C2), the source's red (C3)
@@ -299,8 +310,9 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario, command: str 
     map_axes(ax)
     ax.set_aspect("equal", adjustable="datalim")
     err = "-" if result.error is None else f"{result.error:.{metre_decimals(result.initial_range)}f} m"
-    n = scenario.n_vehicles
-    steps = f"{result.steps} steps" if n == 1 else f"{result.steps // n} steps x {n} vehicles"
+    n, per = scenario.n_vehicles, list(result.vehicle_steps.values())   # a fleet's vehicles may end apart
+    steps = (f"{result.steps} steps" if n == 1 else f"{result.steps // n} steps x {n} vehicles" if len(set(per)) < 2
+             else f"{result.steps} steps (" + ", ".join(map(str, per)) + ")")
     ax.set_title(f"robustloc demo: {scenario.name}, {result.criterion}, {steps}, error {err}")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)

@@ -6,6 +6,8 @@ first position), and a fleet, which the demo runs in lockstep rounds as the comp
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -149,3 +151,49 @@ def test_the_demo_tables_steps_name_each_vehicles_when_they_differ():
     assert row(steps=11, vehicle_steps={"1": 6, "2": 5}).endswith("  11 (vehicle 1: 6, vehicle 2: 5)")
     assert row(steps=6, vehicle_steps={"1": 6}).endswith("  6")
     assert row(steps=6).endswith("  6")
+
+
+def test_the_demo_figures_title_names_each_vehicles_steps_when_they_differ(tmp_path, monkeypatch):
+    """A fleet whose vehicles ended apart (6 and 5 steps): the title is not 11 // 2 = "5 steps x 2"."""
+    import matplotlib
+
+    from robustloc import demo
+
+    matplotlib.use("Agg")
+    path = tmp_path / "two.toml"
+    path.write_text('source = [3.0, 1.0]\nvehicles = [{start = [1.0, 0.0]}]\n')
+    scenario = load_scenario(path)
+    figures = []
+    monkeypatch.setattr(demo, "save_figure", lambda fig, where: figures.append(fig))
+    for per, title in (({"1": 6, "2": 5}, "11 steps (6, 5)"), ({"1": 6, "2": 6}, "6 steps x 2 vehicles")):
+        result = demo.DemoResult(completed=False, steps=sum(per.values()), estimate=None, source=scenario.source,
+                                 error=None, sigma_axes=None, wall_s=1.0, criterion="posterior-d", journal="j.db",
+                                 bearings=3, vehicle_steps=per, initial_range=scenario.initial_range)
+        demo.plot_trajectory(result, None, tmp_path / "t.png", scenario, "robustloc demo")
+        assert f", {title}, " in figures[-1].axes[0].get_title()
+        matplotlib.pyplot.close(figures[-1])
+
+
+@pytest.mark.parametrize("argv", [["robustloc"], ["robustloc", "-v", "compare"]])
+def test_the_demo_figure_names_a_command_that_runs_its_options(tmp_path, monkeypatch, argv):
+    """Run from code (or from another command): every option off its default, none as "None",
+    each word quoted, so the stamp's text parses back to the same options."""
+    import argparse
+    import shlex
+
+    from robustloc import demo
+
+    monkeypatch.setattr(sys, "argv", argv)
+    opts = demo.DemoOptions(out=tmp_path / "my demo", camera=True, steps=None, seed=3, scenario="far-source.toml",
+                            criterion="lookahead-d", candidates=90, estimator="implicit", guard=False, timeout=30.0)
+    words = shlex.split(demo.demo_command(opts))
+    assert words[:2] == ["robustloc", "demo"] and "None" not in words
+    ap = argparse.ArgumentParser()
+    demo.register(ap.add_subparsers())
+    args = ap.parse_args(words[1:])
+    assert (Path(args.out), args.camera, args.steps, args.seed, args.scenario, args.criterion, args.candidates,
+            args.estimator, args.guard, args.timeout) == (opts.out, True, None, 3, opts.scenario, opts.criterion,
+                                                          90, "implicit", False, 30.0)
+    assert shlex.split(demo.demo_command(demo.DemoOptions()))[2:] == ["--out", "out/demo"]
+    monkeypatch.setattr(sys, "argv", ["robustloc", "-v", "demo", "--out", "a b"])
+    assert shlex.split(demo.demo_command(opts)) == ["robustloc", "demo", "--out", "a b"]
