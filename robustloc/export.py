@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +55,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("export")
     p.add_argument("journal", help="journal file written by serve/demo")
     p.add_argument("--format", choices=FORMATS, required=True, help="csv, mcap or tum")
-    p.add_argument("--out", required=True, help="file to write, its folder made if missing (tum: "
+    p.add_argument("--out", required=True, help="file to write (not a folder), its folder made if missing (tum: "
                                                 "FILE-vehicle-<id>.tum and FILE-source.tum beside it, for --out "
                                                 "FILE.tum; the source only at updates where it is observable)")
     p.add_argument("--config", help="service TOML file the journal was written with (noise model)")
@@ -63,6 +64,9 @@ def register(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.out.endswith(("/", os.sep)) or Path(args.out).is_dir():   # Path("new/") is "new": a file, not the folder
+        raise ConfigError(f"--out {args.out} is a folder: name the file to write in it "
+                          f"(--out {Path(args.out) / ('run.' + args.format)})")
     folder = Path(args.out).parent   # made if missing, as every --out folder is, once the export can be written
     check_creatable_dir(folder, "--out folder")
     replayed = replay_journal(args.journal, args.config)

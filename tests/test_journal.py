@@ -543,6 +543,15 @@ def test_export_makes_the_folder_of_out_as_every_out_folder_is_and_only_when_it_
                  "--out", str(tmp_path / "never" / "e.csv")]) == 1
     assert "not a robustloc journal" in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+    # a folder for --out (new or not): one line, no file named as the folder
+    (tmp_path / "old").mkdir()
+    for out in (str(tmp_path / "folder") + "/", str(tmp_path / "old")):
+        for force in ([], ["--force"]):
+            assert main(["export", journal, "--format", "mcap", "--out", out, *force]) == 1
+            err = capsys.readouterr().err.strip().splitlines()
+            assert err == [f"robustloc export: error: --out {out} is a folder: name the file to write in it "
+                           f"(--out {Path(out) / 'run.mcap'})"], err
+    assert not (tmp_path / "folder").exists() and list((tmp_path / "old").iterdir()) == []
 
 
 def test_a_lock_file_that_cannot_be_written_is_one_line_and_no_lock_is_kept(tmp_path):
