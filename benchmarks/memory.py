@@ -133,6 +133,14 @@ def main() -> None:
     ap.add_argument("--criterion", default="posterior-d")
     ap.add_argument("--tracemalloc", action="store_true", help="print the allocation sites that grew most")
     args = ap.parse_args()
+    if args.inbox and args.frames < 1:
+        ap.error(f"--frames must be at least 1, got {args.frames}")
+    if args.inbox and args.inbox_bytes < 0:
+        ap.error(f"--inbox-bytes must be 0 (no bound) or more, got {args.inbox_bytes}")
+    if not args.inbox and (args.steps < 1 or args.every < 1):
+        ap.error("--steps and --every must be at least 1")
+    if not args.inbox and not 1 <= args.start <= args.steps:
+        ap.error(f"--from must be a step of the run, 1..{args.steps}, got {args.start}")
     if args.inbox:
         inbox(args.frames, args.inbox_bytes)
         return

@@ -22,6 +22,18 @@ def test_fig1b_refuses_a_run_without_its_checkpoints(args):
     assert lines[-1].startswith("fig1b.py: error: --steps must be at least 80") and "Traceback" not in p.stderr
 
 
+@pytest.mark.parametrize("args, said", [(["--inbox", "--frames", "0"], "--frames must be at least 1"),
+                                        (["--inbox", "--inbox-bytes", "-5"], "--inbox-bytes must be 0 (no bound) or more"),
+                                        (["--every", "0"], "--steps and --every must be at least 1"),
+                                        (["--steps", "5"], "--from must be a step of the run, 1..5")])
+def test_memory_refuses_what_it_cannot_measure_before_opening_anything(args, said):
+    # --inbox --frames 0 was an IndexError after two Zenoh sessions opened, --inbox-bytes -5 the link's InputError
+    p = subprocess.run([sys.executable, str(BENCHMARKS / "memory.py"), *args], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.strip().splitlines()[-1].startswith(f"memory.py: error: {said}") and "Traceback" not in p.stderr
+
+
 #: prints each script's exit code and ``--help`` output, every script run as ``python SCRIPT --help``
 #: runs it (``__main__``, its folder first on sys.path) but in one interpreter: one import of
 #: GTSAM, numpy and pymavlink for all of them, not one each
