@@ -43,6 +43,7 @@ import dataclasses
 import math
 import os
 import platform
+import shlex
 
 import numpy as np
 
@@ -82,6 +83,19 @@ def divergence_threshold(initial_range: float, step: float) -> float:
     and their errors place the source to a fraction of a step, not of the start range (near-1um:
     0.5 x 1 um would call every run divergent that ends 0.2 mm off)."""
     return DIVERGENCE_FRACTION * max(initial_range, step)
+
+
+def rerun_command(summary: dict, scenario_file: str = "FILE.toml") -> str:
+    """The command that runs the comparison of ``summary`` again on its ``scenario_keys``
+    written as ``scenario_file``: every setting that shapes runs.csv from summary.json, so it
+    holds for a grid's scenario (whose own command names the grid) or a seed of ``--seeds``."""
+    words = ["robustloc", "compare", "--scenario", scenario_file, "--runs", str(summary["runs"]),
+             "--steps", str(summary["steps"]), "--strategies", ",".join(summary["strategies"]),
+             "--estimator", summary["estimator"], "--seed", str(summary["seed"]),
+             "--candidates", str(summary["candidates"])]
+    words += [] if summary["guard"] else ["--no-guard"]
+    words += ["--baseline", summary["baseline"]] if summary.get("baseline") else []
+    return shlex.join(words)
 
 
 def checkpoints(steps: int) -> tuple[int, int, int]:
@@ -855,8 +869,8 @@ def markdown(summary: dict, command: str) -> str:
                "*(n of N)* after a ratio says how many runs it used when not all of them."), ""]
     if summary.get("scenario_keys"):
         lines += ["## The scenario", "",
-                  ("Every key of the problem these runs drove, as a scenario file: this text in FILE.toml and the "
-                   "command above with `--scenario FILE.toml` run them again (summary.json's `scenario_keys`)."), "",
+                  ("Every key of the problem these runs drove, as a scenario file: this text in FILE.toml and "
+                   f"`{rerun_command(summary)} --out DIR` run them again (summary.json's `scenario_keys`)."), "",
                    "```toml", scenario_toml(summary["scenario_keys"]).rstrip("\n"), "```", ""]
     return "\n".join(lines)
 

@@ -86,3 +86,28 @@ def test_a_name_any_toml_string_can_hold_is_written_as_one_the_loader_reads(tmp_
     again = tmp_path / "again.toml"
     again.write_text(scenario_toml(scenario.file_keys()), encoding="utf-8")
     assert load_scenario(again) == scenario
+
+
+def test_a_grid_scenarios_summary_names_a_command_that_reruns_it(tmp_path):
+    """A grid's scenario: its summary.md's command is the grid's (which takes no --scenario);
+    the scenario section's own command, with its text as FILE.toml, gives runs.csv byte for byte."""
+    import shlex
+
+    from robustloc.sim.grid import compare_grid
+
+    (tmp_path / "own.toml").write_text('name = "corridor"\n' + OWN.split("\n", 1)[1])   # a grid's name is a folder
+    (tmp_path / "grid.toml").write_text('strategies = ["identification-d", "posterior-d"]\nscenarios = ["own.toml"]\n'
+                                        'runs = 2\nsteps = 5\nseed = 3\nguard = false\ncandidates = 90\n'
+                                        'baseline = "posterior-d"\n')
+    _, (result,) = compare_grid(tmp_path / "grid.toml", out=tmp_path / "grid", figures=False)
+    first = result.out
+    md = (first / "summary.md").read_text()
+    section = md.split("## The scenario", 1)[1]
+    command = section.split("and `", 1)[1].split(" --out DIR`", 1)[0]
+    (tmp_path / "FILE.toml").write_text(section.split("```toml\n", 1)[1].split("```", 1)[0])
+    words = shlex.split(command)
+    assert words[:2] == ["robustloc", "compare"] and "--no-guard" in words and words[words.index("--seed") + 1] == "3"
+    words[words.index("FILE.toml")] = str(tmp_path / "FILE.toml")
+    assert cli_main([*words[1:], "--out", str(tmp_path / "again"), "--no-figures", "--quiet"]) == 0
+    for name in ("runs.csv", "paths.csv"):
+        assert (tmp_path / "again" / name).read_bytes() == (first / name).read_bytes()
