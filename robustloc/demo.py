@@ -276,6 +276,9 @@ def demo_command(opts: DemoOptions) -> str:
 #: the paths' colours: matplotlib's cycle without the estimate's (C2), the source's red (C3)
 #: and the odometry belief's grey (C7), so a fleet's third or fourth path is never read as either
 PATH_COLOURS = tuple(f"C{i}" for i in (0, 1, 4, 5, 6, 8, 9))
+#: past the seventh vehicle the colours come round again, in the next style (not the belief's
+#: dashes): up to MAX_VEHICLES (16) paths, no two alike
+PATH_STYLES = ("-", "-.", ":")
 
 
 def plot_trajectory(result: DemoResult, cov, path: Path, scenario, command: str | None = None) -> None:
@@ -293,7 +296,8 @@ def plot_trajectory(result: DemoResult, cov, path: Path, scenario, command: str 
         name = "" if len(ids) == 1 else f" {v}"
         if pts:
             a = np.asarray(pts)
-            ax.plot(a[:, 1], a[:, 0], "-", color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.5, label=f"true path{name}")
+            ax.plot(a[:, 1], a[:, 0], PATH_STYLES[i // len(PATH_COLOURS) % len(PATH_STYLES)],
+                    color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.5, label=f"true path{name}")
         if bel:
             b = np.asarray(bel)
             ax.plot(b[:, 1], b[:, 0], "--", color="C7", lw=1.0, label="odometry belief" if i == 0 else None)

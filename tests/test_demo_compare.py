@@ -197,3 +197,29 @@ def test_the_demo_figure_names_a_command_that_runs_its_options(tmp_path, monkeyp
     assert shlex.split(demo.demo_command(demo.DemoOptions()))[2:] == ["--out", "out/demo"]
     monkeypatch.setattr(sys, "argv", ["robustloc", "-v", "demo", "--out", "a b"])
     assert shlex.split(demo.demo_command(opts)) == ["robustloc", "demo", "--out", "a b"]
+
+
+def test_a_fleet_of_sixteen_draws_no_two_paths_alike(tmp_path, monkeypatch):
+    """Seven colours are the paths': the eighth vehicle's path was the first's, colour and style."""
+    import matplotlib
+
+    from robustloc import demo
+
+    matplotlib.use("Agg")
+    more = ", ".join(f"{{start = [{k}.0, 2.0]}}" for k in range(1, 16))
+    path = tmp_path / "sixteen.toml"
+    path.write_text(f"source = [30.0, 1.0]\nvehicles = [{more}]\n")
+    scenario = load_scenario(path)
+    truth = [{"vehicle": v, "x": x + 0.01 * k, "y": y} for v, (x, y) in enumerate(scenario.starts.tolist(), start=1)
+             for k in range(2)]
+    figures = []
+    monkeypatch.setattr(demo, "save_figure", lambda fig, where: figures.append(fig))
+    result = demo.DemoResult(completed=False, steps=0, estimate=None, source=scenario.source, error=None,
+                             sigma_axes=None, wall_s=1.0, criterion="posterior-d", journal="j.db", bearings=0,
+                             truth=truth, initial_range=scenario.initial_range)
+    demo.plot_trajectory(result, None, tmp_path / "t.png", scenario, "robustloc demo")
+    drawn = [(matplotlib.colors.to_hex(ln.get_color()), ln.get_linestyle()) for ln in figures[0].axes[0].get_lines()
+             if ln.get_label().startswith("true path")]
+    assert len(drawn) == 16 and len(set(drawn)) == 16
+    assert "--" not in {style for _, style in drawn}   # the odometry belief's
+    matplotlib.pyplot.close(figures[0])
