@@ -103,7 +103,8 @@ class DemoResult:
         return {"steps": self.steps, "error": self.error, "criterion": self.criterion, "wall_s": self.wall_s,
                 "completed": self.completed, "estimate": self.estimate, "source": self.source,
                 "sigma_axes_1sigma": self.sigma_axes, "bearings": self.bearings, "journal": self.journal,
-                "reason": self.reason, "observable": self.observable, "estimate_reason": self.estimate_reason}
+                "reason": self.reason, "observable": self.observable, "estimate_reason": self.estimate_reason,
+                "vehicle_steps": self.vehicle_steps}
 
     def table(self) -> str:
         nd = metre_decimals(self.initial_range)

@@ -141,7 +141,8 @@ def test_demo_on_a_fleet_scenario_runs_every_vehicle(tmp_path):
     out = tmp_path / "demo"
     result = run_demo_mission(DemoOptions(out=out, steps=4, scenario=str(fleet), quiet=True))
     assert result.completed and result.steps == 4 * scenario.n_vehicles == 12
-    assert json.loads((out / "result.json").read_text())["steps"] == 12
+    written = json.loads((out / "result.json").read_text())
+    assert written["steps"] == 12 and written["vehicle_steps"] == {"1": 4, "2": 4, "3": 4}   # the table's too
     for v in range(1, scenario.n_vehicles + 1):
         assert len(dump(out / f"vehicle-{v}.tlog", "SET_POSITION_TARGET_LOCAL_NED")) >= 4, v
         first = next(r for r in result.truth if r["vehicle"] == v)
