@@ -8,11 +8,11 @@ y east, m; angles rad.
 Commands: :class:`SetMode` (``MAV_CMD_DO_SET_MODE`` in a COMMAND_LONG, custom mode),
 :class:`Arm` (``MAV_CMD_COMPONENT_ARM_DISARM``), :class:`GoTo`
 (``SET_POSITION_TARGET_LOCAL_NED``, type_mask 3580: position only), :class:`RequestMessage`
-(``MAV_CMD_REQUEST_MESSAGE``).
+(``MAV_CMD_REQUEST_MESSAGE``), :class:`ParamRead` (``PARAM_REQUEST_READ``).
 Telemetry: :class:`Heartbeat`, :class:`LocalPosition`, :class:`Attitude`,
 :class:`CommandAck`, :class:`SystemTime`, :class:`StatusText`, :class:`GlobalOrigin`,
 :class:`MissionAck`, :class:`MissionRequest`, and the guided target the vehicle reports,
-:class:`ReportedTarget`.
+:class:`ReportedTarget`, and :class:`ParamValue`.
 """
 
 from __future__ import annotations
@@ -99,7 +99,15 @@ class DataStream:
     rate_hz: int
 
 
-Command = SetMode | Arm | GoTo | RequestMessage | MessageInterval | DataStream
+@dataclass(frozen=True)
+class ParamRead:
+    """Ask for one parameter by name (PARAM_REQUEST_READ, param_index -1): never acked,
+    ArduPilot answers with its PARAM_VALUE, or nothing for a name it does not have."""
+
+    name: str
+
+
+Command = SetMode | Arm | GoTo | RequestMessage | MessageInterval | DataStream | ParamRead
 #: the commands the autopilot answers with a COMMAND_ACK (sent as COMMAND_LONG); a target
 #: (SET_POSITION_TARGET) and REQUEST_DATA_STREAM are never acked
 ACKED_COMMANDS = (SetMode, Arm, RequestMessage, MessageInterval)
@@ -149,6 +157,8 @@ def encode(mav: M.MAVLink, vehicle: int, cmd: Command, component: int = AUTOPILO
                                        cmd.interval_us, 0, 0, 0, 0, 0)
     if isinstance(cmd, DataStream):
         return mav.request_data_stream_encode(vehicle, component, cmd.stream_id, cmd.rate_hz, 1)
+    if isinstance(cmd, ParamRead):
+        return mav.param_request_read_encode(vehicle, component, cmd.name.encode("ascii"), -1)
     raise TypeError(f"not an autopilot command: {cmd!r}")
 
 #: HEARTBEAT types of what is no vehicle's autopilot, whatever component it sends from: a
@@ -369,8 +379,29 @@ class ReportedTarget:
     geodetic: bool
 
 
+@dataclass(frozen=True)
+class ParamValue:
+    """PARAM_VALUE: parameter ``name`` is ``value`` (a float on the wire; ArduPilot C-casts
+    its integer parameters, MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT). It names no station: the
+    answer to any station's read or set looks the same."""
+
+    name: str
+    value: float
+
+
+#: Rover's GCS failsafe (Rover/failsafe.cpp): FS_ACTION -> the modes it tries, in order, each
+#: if the one before cannot be entered (1 RTL, 2 Hold, 3 SmartRTL or RTL, 4 SmartRTL or Hold;
+#: 0 changes no mode)
+FS_ACTION_MODES: dict[int, tuple[Mode, ...]] = {
+    0: (), 1: (Mode.RTL, Mode.HOLD), 2: (Mode.HOLD,), 3: (Mode.SMART_RTL, Mode.RTL, Mode.HOLD),
+    4: (Mode.SMART_RTL, Mode.HOLD)}
+#: the parameter naming the station whose heartbeat Rover's GCS failsafe watches: SYSID_MYGCS,
+#: MAV_GCS_SYSID in newer releases (a vehicle answers the one it has)
+GCS_SYSID_PARAMS = ("SYSID_MYGCS", "MAV_GCS_SYSID")
+
+
 Telemetry = (Heartbeat | LocalPosition | Attitude | CommandAck | SystemTime | StatusText | GlobalOrigin
-             | MissionAck | MissionRequest | ReportedTarget)
+             | MissionAck | MissionRequest | ReportedTarget | ParamValue)
 
 
 def decode(msg: Any) -> Telemetry | None:
@@ -397,6 +428,9 @@ def decode(msg: Any) -> Telemetry | None:
     if kind == "POSITION_TARGET_LOCAL_NED" and not msg.type_mask & _POSITION_IGNORED \
             and msg.coordinate_frame == M.MAV_FRAME_LOCAL_NED:
         return ReportedTarget(float(msg.x), float(msg.y), False)
+    if kind == "PARAM_VALUE":
+        name = msg.param_id if isinstance(msg.param_id, str) else bytes(msg.param_id).decode("ascii", "replace")
+        return ParamValue(name.split("\x00", 1)[0], float(msg.param_value))
     if kind == "STATUSTEXT":
         text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
         return StatusText(text.rstrip("\x00"))

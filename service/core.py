@@ -592,6 +592,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if not self.input_behind:   # its answer would only queue behind the backlog
             self.ask_origins(now)
             self.ask_telemetry_rates(now)
+            self.ask_failsafe_params(now)
         if self._suppressed:
             self.publish_suppressed()
         self.say_gate_restarts(now)

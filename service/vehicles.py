@@ -126,6 +126,9 @@ MISSED_WINDOW = 60.0
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
+#: how many times (``command_retry`` s apart) the service reads a vehicle's failsafe parameters
+#: (:meth:`VehicleControl.ask_failsafe_params`) before it gives up: then they stay unknown
+PARAM_READS = 5
 #: the telemetry the service reads at its rate (``telemetry_rate_hz``): message id -> the
 #: REQUEST_DATA_STREAM group that holds it on ArduPilot (SRn_POSITION, SRn_EXTRA1)
 RATE_MESSAGES = {M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: M.MAV_DATA_STREAM_POSITION,
@@ -401,6 +404,13 @@ class VehicleState:
     #: :attr:`back_wall` of the outage whose failsafe was taken back as the vehicle's own: the
     #: window after it is spent (a failsafe's mode seen next in it is a new change, a pilot's)
     failsafe_taken: float | None = None
+    #: the station whose heartbeat its GCS failsafe watches (its SYSID_MYGCS, or MAV_GCS_SYSID)
+    #: and its FS_ACTION, as its PARAM_VALUEs said (any station's read or set: the vehicle's
+    #: value either way); None: not known
+    failsafe_station: int | None = None
+    failsafe_action: int | None = None
+    param_reads: int = 0              # PARAM_REQUEST_READ rounds sent (:meth:`VehicleControl.ask_failsafe_params`)
+    param_read_wall: float | None = None   # wall s of the last of them
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
     #: arrivals (clock s) of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
@@ -496,13 +506,14 @@ class VehicleState:
         self.blind_moves = self.blind_moves + 1 if self.bearings_used == self.bearings_at_plan else 0
         self.bearings_at_plan = self.bearings_used
 
-    def failsafe_evidence(self, margin: float) -> tuple[bool | None, str]:
+    def failsafe_evidence(self, margin: float, system_id: int, reads_left: bool) -> tuple[bool | None, str]:
         """Whether the failsafe's mode it was found in as its link came back is its GCS failsafe
         for the service's lost link, on what was heard since the outage began (its last
         heartbeat before the loss; after a restart of ours, since the start): (True, ""): its
-        own words say so (GCS_FAILSAFE_TEXTS) and no other station was heard; (False, why
-        not): a ground station was heard driving it from ``margin`` s before the outage, or its
-        words name another failsafe; (None, ""): no word of it yet. Where it is not known, the
+        own words say so (GCS_FAILSAFE_TEXTS), no other station was heard and its parameters
+        agree (:meth:`failsafe_setup`); (False, why not): a ground station was heard driving it from ``margin`` s before the outage, or its
+        words name another failsafe, or its parameters do not agree; (None, ...): no word of it, or
+        of its parameters, yet. Where it is not known, the
         human wins: only True lets ``auto_resume_after_own_failsafe`` take it back."""
         since = -math.inf if self.back_after_restart or self.lost_heard is None else self.lost_heard
         if self.station_heard is not None and self.station_heard[1] >= since - margin:
@@ -511,8 +522,25 @@ class VehicleState:
             return False, (f'its own words name another failsafe ("{self.other_failsafe_said[0]}"), not the GCS '
                            "failsafe of the service's link")
         if self.gcs_failsafe_said is not None and self.gcs_failsafe_said >= since:
-            return True, ""
+            return self.failsafe_setup(system_id, reads_left)
         return None, ""
+
+    def failsafe_setup(self, system_id: int, reads_left: bool) -> tuple[bool | None, str]:
+        """Whether its failsafe's parameters make its mode the GCS failsafe of the service's link:
+        its GCS failsafe watches ``system_id`` (SYSID_MYGCS) and its mode is one FS_ACTION
+        enters (autopilot.FS_ACTION_MODES). (None, why): not read yet, ``reads_left``; (False,
+        why not) else, unknown included: the human wins."""
+        if self.failsafe_station is None or self.failsafe_action is None:
+            missing = " and ".join(n for n, v in (("SYSID_MYGCS", self.failsafe_station),
+                                                  ("FS_ACTION", self.failsafe_action)) if v is None)
+            return (None if reads_left else False), f"its {missing} not known (PARAM_REQUEST_READ unanswered)"
+        if self.failsafe_station != system_id:
+            return False, (f"its GCS failsafe watches system {self.failsafe_station} (SYSID_MYGCS), not the "
+                           f"service's {system_id}: another station's link")
+        if self.mode not in autopilot.FS_ACTION_MODES.get(self.failsafe_action, ()):
+            return False, (f"{autopilot.mode_name(self.mode)} is not what its FS_ACTION {self.failsafe_action} "
+                           "enters: changed by a human")
+        return True, ""
 
     def handed_back(self) -> None:
         """Its operator hands it back (a resume, live or read back from the journal): the
@@ -832,6 +860,10 @@ class VehicleControl:
                     waiting, vs.unmapped = vs.unmapped, []
                     for b in waiting:
                         self._check_unix_bearing(vs, b, now)
+        elif isinstance(tm, autopilot.ParamValue):
+            self._on_param_value(vs, tm)
+            if vs.failsafe_wait is not None and self._judge_failsafe_wait(vs) and vs.link == Link.CONFIGURING:
+                self._configure(vs, now)
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
             vs.status_text = tm.text   # e.g. ArduPilot's "PreArm: ..." while it refuses to arm
@@ -1059,6 +1091,47 @@ class VehicleControl:
             self.counters["command.request_origin"] += 1
             self._send_command(vs, RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN))
 
+    def ask_failsafe_params(self, now: float) -> None:
+        """With ``auto_resume_after_own_failsafe``, read each vehicle's failsafe parameters
+        (autopilot.GCS_SYSID_PARAMS, FS_ACTION) with PARAM_REQUEST_READ, those not known yet,
+        ``command_retry`` s apart, at most PARAM_READS times (:meth:`VehicleState.failsafe_setup`
+        judges them; unknown, the human wins). A read changes nothing on the vehicle; it goes
+        only to one whose link is configuring, ready or connected and that is the service's
+        (also while its failsafe's words are awaited: they decide whose it is), never to one
+        an operator took over."""
+        if not self.config.auto_resume_after_own_failsafe:
+            return
+        for vs in self.vehicles.values():
+            if (vs.failsafe_station is not None and vs.failsafe_action is not None) or vs.param_reads >= PARAM_READS \
+                    or vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
+                    or vs.control != Control.SERVICE \
+                    or (vs.param_read_wall is not None and now - vs.param_read_wall < self.config.command_retry):
+                continue
+            vs.param_read_wall, vs.param_reads = now, vs.param_reads + 1
+            names = (autopilot.GCS_SYSID_PARAMS if vs.failsafe_station is None else ()) \
+                + (("FS_ACTION",) if vs.failsafe_action is None else ())
+            for name in names:
+                self.counters["command.param_read"] += 1
+                self._send_command(vs, autopilot.ParamRead(name))
+            if vs.param_reads == PARAM_READS:
+                self.counters["vehicle.param_reads_exhausted"] += 1
+
+    def _on_param_value(self, vs: VehicleState, pv: autopilot.ParamValue) -> None:
+        """A PARAM_VALUE of its autopilot: the failsafe's station or action, whoever asked; a
+        value that cannot be one (not an integer in range) is refused, counted, and changes nothing."""
+        if pv.name not in autopilot.GCS_SYSID_PARAMS and pv.name != "FS_ACTION":
+            return
+        lo, hi = (1, 255) if pv.name != "FS_ACTION" else (0, 255)
+        if not (math.isfinite(pv.value) and pv.value == int(pv.value) and lo <= pv.value <= hi):
+            self.reject("mavlink", f"vehicle {vs.vehicle} PARAM_VALUE {pv.name} {pv.value!r} is no value of it",
+                        publish=False)
+            return
+        self.counters["vehicle.failsafe_param"] += 1
+        if pv.name == "FS_ACTION":
+            vs.failsafe_action = int(pv.value)
+        else:
+            vs.failsafe_station = int(pv.value)
+
     def ask_telemetry_rates(self, now: float) -> None:
         """Ask each vehicle for the telemetry the service reads (RATE_MESSAGES: its
         LOCAL_POSITION_NED and ATTITUDE) at ``telemetry_rate_hz`` with
@@ -1259,7 +1332,7 @@ class VehicleControl:
             # station was heard driving it (VehicleState.failsafe_evidence): a station's HOLD made
             # while the service heard nothing looks the same on the wire
             auto = back and vs.armed and vs.mode in FAILSAFE_MODES and self.config.auto_resume_after_own_failsafe
-            said, why_not = vs.failsafe_evidence(self.config.heartbeat_timeout) if auto else (None, "")
+            said, why_not = self._failsafe_evidence(vs) if auto else (None, "")
             if auto and said:
                 vs.failsafe_taken = vs.back_wall
             if not (auto and said):
@@ -1510,6 +1583,10 @@ class VehicleControl:
             self.counters["command.arm"] += 1
             self._send_command(vs, Arm(True))
 
+    def _failsafe_evidence(self, vs: VehicleState) -> tuple[bool | None, str]:
+        """:meth:`VehicleState.failsafe_evidence` with the service's id and its reads left."""
+        return vs.failsafe_evidence(self.config.heartbeat_timeout, self.config.system_id, vs.param_reads < PARAM_READS)
+
     def _judge_failsafe_wait(self, vs: VehicleState) -> bool:
         """Judge a failsafe's mode awaiting the vehicle's words (:attr:`VehicleState.failsafe_wait`)
         on what has been heard (:meth:`VehicleState.failsafe_evidence`): its GCS failsafe said
@@ -1517,7 +1594,7 @@ class VehicleControl:
         failsafe named, or an input of the vehicle taken that arrived after the wait's end with
         no word: its operator's. True once judged (then configure it); False while it still waits."""
         reason, due = vs.failsafe_wait
-        said, why_not = vs.failsafe_evidence(self.config.heartbeat_timeout)
+        said, why_not = self._failsafe_evidence(vs)
         if said and vs.gcs_failsafe_said <= due:
             vs.failsafe_wait, vs.failsafe_taken = None, vs.back_wall
             self.counters["vehicle.own_failsafe_said"] += 1

@@ -29,10 +29,11 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from robustloc.bridges.autopilot import FS_ACTION_MODES
 from robustloc.errors import ConfigError, InputError, TransportError
 from robustloc.graphs.models import BEARING_NOISE_KINDS, BearingNoise, MotionNoise, uniform_std
 from robustloc.sim import telemetry
-from robustloc.sim.ardupilot import (MAX_TARGET_M, SAME_TARGET_M, MODES, POSITION_ONLY_MASK, STREAM_PARAMS, STREAMABLE, FailsafeAction,
+from robustloc.sim.ardupilot import (MAX_TARGET_M, SAME_TARGET_M, MODES, POSITION_ONLY_MASK, STREAM_PARAMS, STREAMABLE,
                                      Mode)
 from robustloc.sim.mission import NAV_COMMANDS, ROVER_DO_COMMANDS, ROVER_UNSIMULATED, MissionProtocol
 from robustloc.sim.params import Param, ParamTable, default_params, param_name, param_value_message
@@ -443,16 +444,9 @@ class Rover(RoverMotion):
         if lost and not self.failsafe_triggered and self.mode not in (Mode.HOLD, Mode.RTL):
             self.failsafe_triggered = True
             self.text(M.MAV_SEVERITY_WARNING, "GCS Failsafe")
-            action = int(self.params["FS_ACTION"])
-            if action == FailsafeAction.NONE:
-                return
-            if action == FailsafeAction.SMARTRTL and self.set_mode(Mode.SMART_RTL, "failsafe"):
-                return
-            if action in (FailsafeAction.RTL, FailsafeAction.SMARTRTL) and self.set_mode(Mode.RTL, "failsafe"):
-                return
-            if action == FailsafeAction.SMARTRTL_HOLD and self.set_mode(Mode.SMART_RTL, "failsafe"):
-                return
-            self.set_mode(Mode.HOLD, "failsafe")
+            for mode in FS_ACTION_MODES[int(self.params["FS_ACTION"])]:   # each if the one before fails
+                if self.set_mode(mode, "failsafe"):
+                    return
 
     # --- input -------------------------------------------------------------------------
 

@@ -44,11 +44,27 @@ class Rovers:
         self.mav = {v: mavlink2.MAVLink(None, v, 1) for v in vehicles}
         self.t_ms = {v: 60_000 for v in vehicles}   # up for a minute, as vehicles are
         self.pos = {v: (0.1 * v, 0.0) for v in vehicles}
+        #: the parameters each answers a PARAM_REQUEST_READ of (with its next heartbeat), as Rover
+        #: 4.5 does: its GCS failsafe watches the service's heartbeat and holds; none of another name
+        self.params = {v: {"SYSID_MYGCS": float(self.config.system_id), "FS_ACTION": 2.0} for v in vehicles}
+        self._answered: dict[int, object] = {}
         for v in vehicles if heard else ():   # (heard=False: the test sends the first heartbeat)
             self.heartbeat(v)
 
     def heartbeat(self, v: int, mode: int = GUIDED, armed: bool = True) -> None:
         self.msg(v, self.mav[v].heartbeat_encode(10, 3, 1 | (128 if armed else 0), mode, 4))
+        self.answer_params()
+
+    def answer_params(self) -> None:
+        """Each PARAM_REQUEST_READ sent and not answered yet, answered with its PARAM_VALUE."""
+        for v, m in list(self.out.sent):
+            if m.get_type() != "PARAM_REQUEST_READ" or id(m) in self._answered:
+                continue
+            self._answered[id(m)] = m   # (held: its id stays its own)
+            name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+            if name in self.params.get(v, {}):
+                self.msg(v, self.mav[v].param_value_encode(name.encode(), self.params[v][name], mavlink2.MAV_PARAM_TYPE_INT16,
+                                                            len(self.params[v]), list(self.params[v]).index(name)))
 
     def msg(self, v: int, m) -> None:
         frame = bytes(m.pack(self.mav[v]))
@@ -64,6 +80,7 @@ class Rovers:
         self.now += 0.05
         self.position(v)
         self.core.tick(self.now)
+        self.answer_params()
         x, y = self.pos[v]
         self.core.handle_bearing_payload(v, Bearing(vehicle=v, time=self.t_ms[v] / 1000, azimuth=math.atan2(1 - y, -x),
                                                     frame="world", sigma=0.1).to_bytes(), self.now)

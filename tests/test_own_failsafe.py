@@ -12,8 +12,8 @@ import math
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from robustloc.bridges.autopilot import GUIDED, HOLD, RTL
-from robustloc.service.vehicles import NO_FAILSAFE_WORDS, NOT_RESUMED, VehicleState, failsafe_words
+from robustloc.bridges.autopilot import GUIDED, HOLD, RTL, Mode
+from robustloc.service.vehicles import NO_FAILSAFE_WORDS, NOT_RESUMED, PARAM_READS, VehicleState, failsafe_words
 from test_faults_reboot import Rovers
 
 LEFT = "left GUIDED/armed (mode 4, armed True) without a command of the service while its link was lost"
@@ -43,8 +43,9 @@ def test_which_words_are_a_gcs_failsafes(text, said):
 ])
 def test_the_evidence_of_a_failsafe_for_the_services_link(station, other, gcs, after_restart, want):
     vs = VehicleState(1, lost_heard=None if after_restart else 100.0, back_after_restart=after_restart,
-                      station_heard=station, other_failsafe_said=other, gcs_failsafe_said=gcs)
-    said, why = vs.failsafe_evidence(margin=3.0)
+                      station_heard=station, other_failsafe_said=other, gcs_failsafe_said=gcs, mode=HOLD,
+                      failsafe_station=245, failsafe_action=2)
+    said, why = vs.failsafe_evidence(margin=3.0, system_id=245, reads_left=False)
     assert said is want
     assert bool(why) == (want is False)
     if station is not None and want is False:
@@ -56,7 +57,11 @@ def test_the_evidence_of_a_failsafe_for_the_services_link(station, other, gcs, a
 
 def _lost(tmp_path, **cfg) -> Rovers:
     """Driven 4 steps with ``auto_resume_after_own_failsafe``, then its heartbeat lost."""
-    rig = Rovers(tmp_path, vehicles=(1,), auto_resume_after_own_failsafe=cfg.pop("auto", True), **cfg)
+    return _lost_from(Rovers(tmp_path, vehicles=(1,), auto_resume_after_own_failsafe=cfg.pop("auto", True), **cfg))
+
+
+def _lost_from(rig: Rovers) -> Rovers:
+    """``rig`` driven 4 steps, then its heartbeat lost."""
     for _ in range(4):
         rig.step(1)
     rig.now += 10.0
@@ -242,5 +247,92 @@ def test_a_resume_of_the_vehicle_while_its_words_are_awaited_hands_it_to_the_ser
         assert (vs.control, vs.link) == ("service", "ready")
         assert rig.core.counters["vehicle.paused_by_operator"] == 0
         assert rig.core.counters.get("vehicle.failsafe_unsaid", 0) == 0
+    finally:
+        rig.journal.close()
+
+
+@pytest.mark.parametrize("station,action,mode,reads_left,want,why", [
+    (245, 2, HOLD, False, True, ""),
+    (245, 1, RTL, False, True, ""),
+    (245, 1, HOLD, False, True, ""),                  # Rover holds where it cannot enter RTL
+    (245, 3, Mode.SMART_RTL, False, True, ""),
+    (245, 4, RTL, False, False, "RTL (11) is not what its FS_ACTION 4 enters: changed by a human"),
+    (245, 2, RTL, False, False, "RTL (11) is not what its FS_ACTION 2 enters: changed by a human"),
+    (245, 0, HOLD, False, False, "HOLD (4) is not what its FS_ACTION 0 enters: changed by a human"),
+    (255, 2, HOLD, False, False, "its GCS failsafe watches system 255 (SYSID_MYGCS), not the service's 245: "
+                                 "another station's link"),
+    (None, 2, HOLD, True, None, "its SYSID_MYGCS not known (PARAM_REQUEST_READ unanswered)"),
+    (None, None, HOLD, False, False, "its SYSID_MYGCS and FS_ACTION not known (PARAM_REQUEST_READ unanswered)"),
+    (245, None, HOLD, False, False, "its FS_ACTION not known (PARAM_REQUEST_READ unanswered)"),
+])
+def test_its_failsafe_parameters_decide_whose_link_and_which_mode(station, action, mode, reads_left, want, why):
+    vs = VehicleState(1, mode=mode, failsafe_station=station, failsafe_action=action)
+    assert vs.failsafe_setup(245, reads_left) == (want, why)
+
+
+def test_a_failsafe_watching_another_stations_heartbeat_is_the_humans(tmp_path):
+    """SYSID_MYGCS 255: its "GCS Failsafe" is of a ground station's link, not the service's."""
+    rig = Rovers(tmp_path, vehicles=(1,), heard=False, auto_resume_after_own_failsafe=True)
+    rig.params[1]["SYSID_MYGCS"] = 255.0
+    rig.heartbeat(1)
+    try:
+        rig = _lost_from(rig)
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        assert (vs.failsafe_station, vs.failsafe_action) == (255, 2)
+        _say(rig, "GCS Failsafe")
+        _back(rig, HOLD, 1.0)
+        want = "its GCS failsafe watches system 255 (SYSID_MYGCS), not the service's 245: another station's link"
+        assert vs.control == "paused-by-operator" and vs.control_reason == LEFT + NOT_RESUMED + want, vs.control_reason
+        assert rig.core.health(worker_alive=True)["not_resumed"] == {1: want}
+        assert GUIDED not in _set_modes(rig, n)
+    finally:
+        rig.journal.close()
+
+
+def test_unanswered_reads_are_bounded_and_leave_the_failsafe_the_humans(tmp_path):
+    """A vehicle that answers no PARAM_REQUEST_READ: PARAM_READS rounds ``command_retry`` s
+    apart, counted; then its GCS failsafe said is the human's; nothing is read of it after."""
+    rig = Rovers(tmp_path, vehicles=(1,), heard=False, auto_resume_after_own_failsafe=True)
+    rig.params[1] = {}
+    rig.heartbeat(1)
+    try:
+        rig.step(1)
+        for _ in range(PARAM_READS + 2):
+            rig.now += rig.config.command_retry
+            rig.t_ms[1] += int(1000 * rig.config.command_retry)
+            rig.heartbeat(1)
+            rig.position(1)
+            rig.core.tick(rig.now)
+        reads = [m.param_id for v, m in rig.out.sent if m.get_type() == "PARAM_REQUEST_READ"]
+        assert reads == ["SYSID_MYGCS", "MAV_GCS_SYSID", "FS_ACTION"] * PARAM_READS, reads
+        assert rig.core.counters["command.param_read"] == 3 * PARAM_READS
+        assert rig.core.counters["vehicle.param_reads_exhausted"] == 1
+        rig = _lost_from(rig)
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        _say(rig, "GCS Failsafe")
+        _back(rig, HOLD, 1.0)
+        want = "its SYSID_MYGCS and FS_ACTION not known (PARAM_REQUEST_READ unanswered)"
+        assert vs.control == "paused-by-operator" and vs.control_reason == LEFT + NOT_RESUMED + want, vs.control_reason
+        assert rig.core.health(worker_alive=True)["not_resumed"] == {1: want}
+        assert rig.out.sent[n:] == []
+    finally:
+        rig.journal.close()
+
+
+def test_a_param_value_that_is_no_value_of_it_is_refused(tmp_path):
+    """PARAM_VALUE of a station's read or set counts (the vehicle's value either way); one
+    that cannot be a system id or an FS_ACTION is refused, counted, and changes nothing."""
+    rig = _lost(tmp_path)
+    try:
+        vs = rig.core.vehicles[1]
+        assert (vs.failsafe_station, vs.failsafe_action) == (245, 2)
+        rejected = rig.core.counters["rejected.mavlink"]
+        for name, value in (("SYSID_MYGCS", 300.0), ("SYSID_MYGCS", 2.5), ("FS_ACTION", math.nan),
+                            ("SYSID_MYGCS", 0.0)):
+            rig.msg(1, rig.mav[1].param_value_encode(name.encode(), value, mavlink2.MAV_PARAM_TYPE_INT16, 2, 0))
+        assert (vs.failsafe_station, vs.failsafe_action) == (245, 2)
+        assert rig.core.counters["rejected.mavlink"] == rejected + 4
+        rig.msg(1, rig.mav[1].param_value_encode(b"SYSID_MYGCS", 255.0, mavlink2.MAV_PARAM_TYPE_INT16, 2, 0))
+        assert vs.failsafe_station == 255   # a station's PARAM_SET of it, answered on every link
     finally:
         rig.journal.close()
