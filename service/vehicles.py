@@ -1108,7 +1108,8 @@ class VehicleControl:
                     or (vs.param_read_wall is not None and now - vs.param_read_wall < self.config.command_retry):
                 continue
             vs.param_read_wall, vs.param_reads = now, vs.param_reads + 1
-            names = (autopilot.GCS_SYSID_PARAMS if vs.failsafe_station is None else ()) \
+            # the newer name only once the older went unanswered (a vehicle answers the one it has)
+            names = (autopilot.GCS_SYSID_PARAMS[:1 if vs.param_reads == 1 else 2] if vs.failsafe_station is None else ()) \
                 + (("FS_ACTION",) if vs.failsafe_action is None else ())
             for name in names:
                 self.counters["command.param_read"] += 1

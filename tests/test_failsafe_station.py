@@ -10,7 +10,11 @@ the rover's own UDP link, which does not fade.
   operator, with the reason, whatever the setting.
 - The rover's own GCS failsafe for the service's link (``SYSID_MYGCS`` = the service's id):
   its "GCS Failsafe" is lost in the fade, and its "GCS Failsafe Cleared", sent once the
-  service's heartbeat reaches it again, says it: taken back, GUIDED again."""
+  service's heartbeat reaches it again, says it: taken back, GUIDED again.
+- The words are not enough: the service reads SYSID_MYGCS and FS_ACTION (PARAM_REQUEST_READ)
+  once the link is up. A GCS failsafe that watches the station's heartbeat (SYSID_MYGCS 255)
+  is of the station's link; a mode that FS_ACTION does not enter (RTL, FS_ACTION Hold) was set
+  by a human during the outage: either way paused by its operator, with the reason."""
 
 from __future__ import annotations
 
@@ -25,7 +29,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from conftest import free_port, open_zenoh_pair, station_command, wait_until
 from robustloc.bridges import keys
-from robustloc.bridges.autopilot import GUIDED, HOLD
+from robustloc.bridges.autopilot import GUIDED, HOLD, RTL
 from robustloc.bridges.router import UdpRouter
 from robustloc.bridges.zenoh_session import declare_bearing_publisher
 from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
@@ -198,5 +202,90 @@ def test_the_rovers_own_gcs_failsafe_for_the_services_link_is_resumed(tmp_path):
             assert vs.control == "service" and not rig.sitl.state().failsafe
             assert svc.core.counters["vehicle.paused_by_operator"] == 0
             assert wait_until(lambda: rig.sitl.state().legs_completed >= legs + 1, 60), rig.sitl.state()
+    finally:
+        rig.close()
+
+
+class StationHeartbeat:
+    """The station's heartbeat at 2 Hz on its own link while :attr:`beating` is set (MAVProxy's)."""
+
+    def __init__(self, station) -> None:
+        self.station, self.beating, self._stop = station, threading.Event(), threading.Event()
+        self.beating.set()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.5):
+            if self.beating.is_set():
+                self.station.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+def _paused_with(rig: FadeRig, svc: Service, want: str) -> None:
+    """Paused by its operator once its link is back, the reason ending in ``want``; nothing sent."""
+    vs = svc.core.vehicles[1]
+    assert wait_until(lambda: vs.control == "paused-by-operator", 2 * HEARTBEAT_TIMEOUT + 10), \
+        (vs.link, vs.control, vs.control_reason, rig.sitl.state())
+    assert vs.control_reason.endswith(NOT_RESUMED + want), vs.control_reason
+    assert svc.core.health(worker_alive=True)["not_resumed"] == {1: want}
+    mode, n_modes, held = rig.sitl.state().mode, svc.core.counters["command.set_mode"], time.monotonic()
+    while time.monotonic() - held < 2.0:   # the human's mode stands
+        assert rig.sitl.state().mode == mode and svc.core.counters["command.set_mode"] == n_modes
+        time.sleep(0.05)
+
+
+def test_a_gcs_failsafe_watching_the_stations_heartbeat_is_not_the_services(tmp_path):
+    """SYSID_MYGCS 255: the station's heartbeat stops with the fade, the rover holds; the station
+    beats again, and its "GCS Failsafe Cleared" reaches the service: the words are of the
+    station's link, read from the rover itself, so the HOLD is the human's."""
+    params = (("FS_GCS_ENABLE", 1), ("SYSID_MYGCS", 255), ("FS_TIMEOUT", 2.5), ("FS_ACTION", 2))
+    rig = FadeRig(tmp_path, params, auto_resume_after_own_failsafe=True)
+    beat = StationHeartbeat(rig.station)
+    try:
+        with rig.bridge, Service(rig.config, session=rig.pair.a) as svc:
+            rig.sitl.start()
+            assert rig.station.wait_heartbeat(timeout=10)   # (its link's address, for the station's heartbeat)
+            vs = svc.core.vehicles[1]
+            assert wait_until(lambda: (vs.failsafe_station, vs.failsafe_action) == (255, 2), 30), vs
+            assert wait_until(lambda: rig.sitl.rover.gcs_last_seen is not None, 10)
+            _faded_until_lost(rig, svc)
+            beat.beating.clear()
+            assert wait_until(lambda: rig.sitl.state().failsafe and rig.sitl.state().mode == HOLD, 10), rig.sitl.state()
+            statustexts = svc.core.counters["mavlink.STATUSTEXT"]
+            rig.hop.restore()
+            beat.beating.set()
+            _paused_with(rig, svc, "its GCS failsafe watches system 255 (SYSID_MYGCS), not the service's "
+                                   f"{SERVICE_SYSTEM_ID}: another station's link")
+            assert vs.gcs_failsafe_said is not None and svc.core.counters["mavlink.STATUSTEXT"] > statustexts
+            assert not rig.sitl.state().failsafe   # cleared by the station's heartbeat
+    finally:
+        beat.close()
+        rig.close()
+
+
+def test_a_mode_its_fs_action_does_not_enter_was_a_humans_during_the_outage(tmp_path):
+    """SYSID_MYGCS = the service's, FS_ACTION 2 (Hold): the rover holds; a station's RTL on its
+    own link while the service hears nothing; "GCS Failsafe Cleared" after: RTL is no mode of
+    its failsafe, the human's."""
+    params = (("FS_GCS_ENABLE", 1), ("SYSID_MYGCS", SERVICE_SYSTEM_ID), ("FS_TIMEOUT", 2.5), ("FS_ACTION", 2))
+    rig = FadeRig(tmp_path, params, auto_resume_after_own_failsafe=True)
+    try:
+        with rig.bridge, Service(rig.config, session=rig.pair.a) as svc:
+            rig.sitl.start()
+            assert rig.station.wait_heartbeat(timeout=10)
+            vs = svc.core.vehicles[1]
+            assert wait_until(lambda: (vs.failsafe_station, vs.failsafe_action) == (SERVICE_SYSTEM_ID, 2), 30), vs
+            assert svc.core.counters["command.param_read"] == 2   # answered at once: SYSID_MYGCS, FS_ACTION
+            _faded_until_lost(rig, svc)
+            assert wait_until(lambda: rig.sitl.state().failsafe and rig.sitl.state().mode == HOLD, 10)
+            station_command(rig.station, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, RTL)
+            assert rig.sitl.state().mode == RTL
+            rig.hop.restore()
+            _paused_with(rig, svc, "RTL (11) is not what its FS_ACTION 2 enters: changed by a human")
+            assert vs.gcs_failsafe_said is not None
     finally:
         rig.close()

@@ -304,8 +304,10 @@ def test_unanswered_reads_are_bounded_and_leave_the_failsafe_the_humans(tmp_path
             rig.position(1)
             rig.core.tick(rig.now)
         reads = [m.param_id for v, m in rig.out.sent if m.get_type() == "PARAM_REQUEST_READ"]
-        assert reads == ["SYSID_MYGCS", "MAV_GCS_SYSID", "FS_ACTION"] * PARAM_READS, reads
-        assert rig.core.counters["command.param_read"] == 3 * PARAM_READS
+        # the newer name (MAV_GCS_SYSID) only once the older went unanswered
+        assert reads == ["SYSID_MYGCS", "FS_ACTION"] + ["SYSID_MYGCS", "MAV_GCS_SYSID", "FS_ACTION"] * (PARAM_READS - 1), \
+            reads
+        assert rig.core.counters["command.param_read"] == len(reads)
         assert rig.core.counters["vehicle.param_reads_exhausted"] == 1
         rig = _lost_from(rig)
         vs, n = rig.core.vehicles[1], len(rig.out.sent)
