@@ -398,8 +398,8 @@ class VehicleState:
     station_heard: tuple[int, float] | None = None
     #: a failsafe's mode seen just after its link came back, with ``auto_resume_after_own_failsafe``
     #: and no word of the vehicle's yet: (the reason it is its operator's if none comes, the
-    #: arrival clock s by which it must); nothing is sent meanwhile
-    #: (:meth:`VehicleControl._judge_failsafe_wait`)
+    #: arrival clock s by which it must); nothing is sent meanwhile but the read of its failsafe's
+    #: parameters (:meth:`VehicleControl.ask_failsafe_params`; :meth:`VehicleControl._judge_failsafe_wait`)
     failsafe_wait: tuple[str, float] | None = None
     #: :attr:`back_wall` of the outage whose failsafe was taken back as the vehicle's own: the
     #: window after it is spent (a failsafe's mode seen next in it is a new change, a pilot's)
@@ -511,10 +511,10 @@ class VehicleState:
         for the service's lost link, on what was heard since the outage began (its last
         heartbeat before the loss; after a restart of ours, since the start): (True, ""): its
         own words say so (GCS_FAILSAFE_TEXTS), no other station was heard and its parameters
-        agree (:meth:`failsafe_setup`); (False, why not): a ground station was heard driving it from ``margin`` s before the outage, or its
-        words name another failsafe, or its parameters do not agree; (None, ...): no word of it, or
-        of its parameters, yet. Where it is not known, the
-        human wins: only True lets ``auto_resume_after_own_failsafe`` take it back."""
+        agree (:meth:`failsafe_setup`); (False, why not): a ground station was heard driving it
+        from ``margin`` s before the outage, its words name another failsafe, or its parameters
+        do not agree; (None, ...): no word of it, or of its parameters, yet. Where it is not
+        known, the human wins: only True lets ``auto_resume_after_own_failsafe`` take it back."""
         since = -math.inf if self.back_after_restart or self.lost_heard is None else self.lost_heard
         if self.station_heard is not None and self.station_heard[1] >= since - margin:
             return False, f"a ground station (system {self.station_heard[0]}) was heard driving it around the outage"
@@ -1109,8 +1109,8 @@ class VehicleControl:
                 continue
             vs.param_read_wall, vs.param_reads = now, vs.param_reads + 1
             # the newer name only once the older went unanswered (a vehicle answers the one it has)
-            names = (autopilot.GCS_SYSID_PARAMS[:1 if vs.param_reads == 1 else 2] if vs.failsafe_station is None else ()) \
-                + (("FS_ACTION",) if vs.failsafe_action is None else ())
+            station = autopilot.GCS_SYSID_PARAMS[:1 if vs.param_reads == 1 else 2]
+            names = (station if vs.failsafe_station is None else ()) + (("FS_ACTION",) if vs.failsafe_action is None else ())
             for name in names:
                 self.counters["command.param_read"] += 1
                 self._send_command(vs, autopilot.ParamRead(name))

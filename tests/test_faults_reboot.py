@@ -63,8 +63,9 @@ class Rovers:
             self._answered[id(m)] = m   # (held: its id stays its own)
             name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
             if name in self.params.get(v, {}):
-                self.msg(v, self.mav[v].param_value_encode(name.encode(), self.params[v][name], mavlink2.MAV_PARAM_TYPE_INT16,
-                                                            len(self.params[v]), list(self.params[v]).index(name)))
+                self.msg(v, self.mav[v].param_value_encode(name.encode(), self.params[v][name],
+                                                            mavlink2.MAV_PARAM_TYPE_INT16, len(self.params[v]),
+                                                            list(self.params[v]).index(name)))
 
     def msg(self, v: int, m) -> None:
         frame = bytes(m.pack(self.mav[v]))

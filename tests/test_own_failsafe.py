@@ -305,8 +305,8 @@ def test_unanswered_reads_are_bounded_and_leave_the_failsafe_the_humans(tmp_path
             rig.core.tick(rig.now)
         reads = [m.param_id for v, m in rig.out.sent if m.get_type() == "PARAM_REQUEST_READ"]
         # the newer name (MAV_GCS_SYSID) only once the older went unanswered
-        assert reads == ["SYSID_MYGCS", "FS_ACTION"] + ["SYSID_MYGCS", "MAV_GCS_SYSID", "FS_ACTION"] * (PARAM_READS - 1), \
-            reads
+        later = ["SYSID_MYGCS", "MAV_GCS_SYSID", "FS_ACTION"] * (PARAM_READS - 1)
+        assert reads == ["SYSID_MYGCS", "FS_ACTION"] + later, reads
         assert rig.core.counters["command.param_read"] == len(reads)
         assert rig.core.counters["vehicle.param_reads_exhausted"] == 1
         rig = _lost_from(rig)
@@ -338,3 +338,24 @@ def test_a_param_value_that_is_no_value_of_it_is_refused(tmp_path):
         assert vs.failsafe_station == 255   # a station's PARAM_SET of it, answered on every link
     finally:
         rig.journal.close()
+
+
+def test_a_param_read_and_its_value_through_the_codec_and_the_sitls_table():
+    """ParamRead -> PARAM_REQUEST_READ by name (index -1) to the vehicle's autopilot, as the
+    SITL reads it; the SITL table's PARAM_VALUE (an INT16, C-cast to float) -> ParamValue."""
+    from robustloc.bridges import autopilot
+    from robustloc.sim.params import ParamTable, default_params, param_name, param_value_message
+    from robustloc.sim.scenarios import load_scenario
+
+    service, rover = mavlink2.MAVLink(None, 245, 191), mavlink2.MAVLink(None, 1, 1)
+    frame = bytes(autopilot.encode(service, 1, autopilot.ParamRead("SYSID_MYGCS")).pack(service))
+    read = mavlink2.MAVLink(None, 0, 0).parse_buffer(frame)[0]
+    assert (read.get_type(), read.target_system, read.target_component, read.param_index) == \
+        ("PARAM_REQUEST_READ", 1, 1, -1)
+    assert param_name(read.param_id) == "SYSID_MYGCS"
+    table = ParamTable(default_params(load_scenario("paper-2016"), 1))
+    table.set("SYSID_MYGCS", 245)
+    for name, want in (("SYSID_MYGCS", 245.0), ("FS_ACTION", 2.0)):
+        msg = param_value_message(rover, table, table.get(name))
+        value = autopilot.decode(mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(msg.pack(rover)))[0])
+        assert value == autopilot.ParamValue(name, want)
