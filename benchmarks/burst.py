@@ -6,8 +6,8 @@ MAVLink bridge and a camera's bearing bridge) would send it after a link outage.
 The service runs in this process (its own Zenoh session on a free loopback port, a real
 SQLite journal in a temp folder); the SITL rover (paper-2016, realtime) runs in a second
 process, its own session over ``tcp/127.0.0.1``, as a rover's companion process would (two
-sessions in one process share Zenoh's runtime threads, and a burst then stalls both). The mission runs until the rover has made ``--steps`` steps, is paused, and then
-``--bearings`` bearings of the source from where it stands (the scenario's bounded-uniform
+sessions in one process share Zenoh's runtime threads, and a burst then stalls both). The mission runs until the rover has made ``--steps`` steps, is paused (the step under way
+ends first, the rover's arrival bearing with it), and then ``--bearings`` bearings of the source from where it stands (the scenario's bounded-uniform
 noise) are put by a BLOCK publisher on the *rover's* session: its MAVLink frames, the
 heartbeat among them, share that link with the burst. ``--heartbeat-timeout`` 1.5 s.
 
@@ -114,8 +114,12 @@ def run_once(n: int, steps: int, queue_items: int, seed: int) -> dict:
             for _reply in a.get(keys.service_queryable("robustloc", "mission"),
                                 payload=json.dumps({"command": "pause"})):
                 pass
-            c = core.counters
             vs = core.vehicles[1]
+            # a step under way goes on to its end, the rover's bearing on arrival: the burst is stamped
+            # after it (older than it by more than reorder_window, the rest would be refused out of order)
+            if not wait(lambda: vs.phase == "idle", 30):
+                raise SystemExit(f"the paused mission's step did not end (phase {vs.phase})")
+            c = core.counters
             accepted0, updates0, refused0 = c["bearing.accepted"], c["updates"], c["rejected.bearing"]
             src = PRESETS["paper-2016"].source
             az = math.atan2(src[1] - vs.belief[1], src[0] - vs.belief[0])
