@@ -348,6 +348,9 @@ class Service:
             pump = threading.Thread(target=self._pump_bearings, args=(bearings,), name="service-bearings", daemon=True)
             pump.start()
             self._pumps.append(pump)
+            # the snapshots a read is answered from, before the first read can come: a state read
+            # answered in between had no vehicles, mission or config (an empty object)
+            self._refresh_snapshots()
             for name in keys.SERVICE_QUERYABLES:
                 self._declare_queryable(keys.service_queryable(p, name), lambda q, name=name: self._on_query(name, q))
             self._watch_other_services()
@@ -358,7 +361,6 @@ class Service:
             self._teardown()
             _remove(created)   # a refused start leaves nothing behind
             raise
-        self._refresh_snapshots()
         # the journal's writer and the Zenoh callbacks need the GIL for a few microseconds
         # while the worker computes; with Python's default 5 ms interval they may wait up to
         # that long behind it (the writer's fsync would then start late), so the process

@@ -343,3 +343,28 @@ def test_pinned_mmap_threshold_gives_large_freed_blocks_back_to_the_os():
     assert int(kept) < 2 << 10                 # and went back to the OS when freed
     _none, _peak, kept_unpinned = probe("default")
     assert int(kept_unpinned) >= 6 << 10       # what the pin is for
+
+
+def test_a_state_read_as_soon_as_the_queryables_are_declared_has_the_whole_state(tmp_path, monkeypatch):
+    """A read that reaches a starting service between its queryables' declaration and the
+    rest of its start (here: while it follows the other services' tokens) is answered from
+    the snapshot taken before them, not an empty one."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"))
+    watch, seen = Service._watch_other_services, []
+
+    def read_then_watch(svc):   # the queryables are declared; the start is not done
+        key = keys.service_queryable(config.prefix, "state")
+        assert wait_until(lambda: seen.extend(r.ok.payload.to_bytes() for r in pair.b.get(key, timeout=2.0)
+                                               if r.ok) or seen, 20), "no reply on the state"
+        watch(svc)
+
+    monkeypatch.setattr(Service, "_watch_other_services", read_then_watch)
+    try:
+        with Service(config, session=pair.a):
+            state = json.loads(seen[0])
+            assert sorted(state["vehicles"]) == ["1"] and state["mission"]["state"] == "idle", state
+            assert state["config"] == config.runtime_dict(), state["config"]
+    finally:
+        pair.b.close()
+        pair.a.close()
