@@ -82,7 +82,14 @@ def test_a_stop_is_taken_at_once_during_a_flood_of_frames_that_holds_the_worker_
             # a config write is still refused at once: the queue is full
             write = [r for r in pair.b.get(keys.service_queryable(config.prefix, "config"),
                                            payload=json.dumps({"candidates": 90}).encode(), timeout=5.0)]
-            puts = svc._queue.puts
+            arrived: list = []   # each request with the inputs ever put when it arrived (the worker goes on meanwhile)
+            queue_request = svc._queue_request
+
+            def noted_arrival(name, query, payload):
+                arrived.append((json.loads(payload) if payload else None, svc._queue.puts))
+                return queue_request(name, query, payload)
+
+            svc._queue_request = noted_arrival
             start = time.monotonic()
             code = main(["client", "--zenoh-connect", pair.endpoint, "--timeout", "5", "mission", "stop"])
             took = time.monotonic() - start
@@ -108,6 +115,9 @@ def test_a_stop_is_taken_at_once_during_a_flood_of_frames_that_holds_the_worker_
     assert took < 3.0, took
     assert behind
     stops = [handled for payload, handled in answered if payload == {"command": "stop"}]
+    puts = [n for payload, n in arrived if payload == {"command": "stop"}]
+    assert len(puts) == 1, arrived
+    puts = puts[0]
     assert len(stops) == 1 and stops[0] < puts, (stops, puts)   # taken ahead of the inputs queued before it
     assert counters["queue.requests_ahead"] == 1, counters
     assert taken == [i % 256 for i in range(sent)], taken[:20]   # then every frame, in order
