@@ -167,11 +167,12 @@ FAILSAFE_MODES = frozenset((autopilot.Mode.HOLD, autopilot.Mode.RTL, autopilot.M
 #: the words ArduPilot Rover says of its GCS failsafe (Rover/failsafe.cpp, STATUSTEXT): "GCS
 #: Failsafe" (WARNING) as it takes its FS_ACTION, "GCS Failsafe Cleared" (INFO) once the
 #: heartbeat of its SYSID_MYGCS comes back, before any heartbeat that is not MAV_STATE_CRITICAL.
-#: The same words of another failsafe ("Throttle Failsafe": its RC link's) name no failsafe of
-#: the service's link (:func:`failsafe_words`)
+#: The words of another failsafe ("Radio Failsafe": its RC link's; "EKF failsafe!": its EKF's,
+#: which enters HOLD) name no failsafe of the service's link (:func:`failsafe_words`)
 GCS_FAILSAFE_TEXTS = ("GCS Failsafe", "GCS Failsafe Cleared")
 #: Rover's words of any failsafe event: "<type> Failsafe", "<type> Failsafe Cleared"
-FAILSAFE_TEXT = re.compile(r"(?P<kind>[A-Za-z][A-Za-z0-9 ]*) Failsafe( Cleared)?")
+#: (Rover/failsafe.cpp), "EKF failsafe!", "EKF failsafe cleared" (Rover/ekf_check.cpp)
+FAILSAFE_TEXT = re.compile(r"(?P<kind>[A-Za-z][A-Za-z0-9 ]*) failsafe(!| cleared)?", re.IGNORECASE)
 #: what follows a takeover's reason when ``auto_resume_after_own_failsafe`` did not take the vehicle
 #: back (then why not: health's ``not_resumed``)
 NOT_RESUMED = "; not resumed (auto_resume_after_own_failsafe): "
@@ -223,8 +224,8 @@ class Mission(enum.StrEnum):
 def failsafe_words(text: str) -> bool | None:
     """What an autopilot's STATUSTEXT says of a failsafe event, in Rover's words
     (FAILSAFE_TEXT): True, its GCS failsafe (GCS_FAILSAFE_TEXTS); False, another failsafe
-    ("Throttle Failsafe"); None, no failsafe event ("PreArm: Throttle below failsafe", "Mode
-    HOLD")."""
+    ("Radio Failsafe", "EKF failsafe!"); None, no failsafe event ("PreArm: Throttle below
+    failsafe", "Mode HOLD")."""
     text = text.strip()
     if text in GCS_FAILSAFE_TEXTS:
         return True

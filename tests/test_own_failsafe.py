@@ -25,6 +25,10 @@ LEFT = "left GUIDED/armed (mode 4, armed True) without a command of the service 
     ("GCS Failsafe?", None), ("Failsafe - Continuing Auto Mode", None), ("PreArm: Throttle below failsafe", None),
     ("Mode HOLD (failsafe)", None),   # the SITL's word of a mode change (Rover says none): no failsafe event
     ("Throttle armed", None), ("ArduRover V4.5.7", None), ("", None),
+    # Rover's other failsafes, in its own words: its RC link's (Rover/radio.cpp) and its EKF's
+    # (Rover/ekf_check.cpp: HOLD, one of FAILSAFE_MODES, in lower case and with a "!")
+    ("Radio Failsafe", False), ("Radio Failsafe Cleared", False),
+    ("EKF failsafe!", False), ("EKF failsafe cleared", False),
 ])
 def test_which_words_are_a_gcs_failsafes(text, said):
     assert failsafe_words(text.rstrip("\x00")) is said
@@ -174,6 +178,26 @@ def test_what_follows_while_its_words_are_awaited_can_make_it_the_humans(tmp_pat
         _say(rig, "GCS Failsafe Cleared")
         _back(rig, HOLD, 2.0)
         assert vs.control == "paused-by-operator" and rig.out.sent[n:] == []
+    finally:
+        rig.journal.close()
+
+
+def test_its_ekf_failsafe_said_in_the_outage_makes_the_hold_the_humans(tmp_path):
+    """Rover's EKF failsafe enters HOLD and says "EKF failsafe!" (Rover/ekf_check.cpp); with
+    FS_OPTIONS' failsafe active in HOLD its GCS failsafe still says "GCS Failsafe" after it.
+    The HOLD seen when the link comes back may then be the EKF failsafe's, not the service's
+    lost link's: the human's, the reason naming the words."""
+    rig = _lost(tmp_path)
+    try:
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        _say(rig, "EKF failsafe!")
+        _say(rig, "GCS Failsafe")
+        _back(rig, HOLD, 1.0)
+        assert vs.control == "paused-by-operator", vs.control_reason
+        assert vs.control_reason == LEFT + NOT_RESUMED + (
+            'its own words name another failsafe ("EKF failsafe!"), not the GCS failsafe of the '
+            "service's link"), vs.control_reason
+        assert GUIDED not in _set_modes(rig, n)
     finally:
         rig.journal.close()
 
