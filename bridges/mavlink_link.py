@@ -82,8 +82,11 @@ LATE_ACCEPT = 3.0
 INBOX_OVERHEAD = 169
 #: messages of the vehicle that a byte-bounded inbox keeps past its bound, in a reserve of an
 #: eighth more (with every frame of another node on the link: a ground station's commands):
-#: what its state, its acks and an operator's changes are told by, never its streamed telemetry
-KEPT_WHEN_FULL = ("HEARTBEAT", "COMMAND_ACK", "MISSION_ACK", "STATUSTEXT", "GPS_GLOBAL_ORIGIN")
+#: what its state, its acks and an operator's changes are told by, never its streamed telemetry.
+#: A MISSION_ACK is told by the MISSION_REQUESTs before it (a mission upload's, no takeover;
+#: without them a guided waypoint's, a takeover), so they are kept with it
+KEPT_WHEN_FULL = ("HEARTBEAT", "COMMAND_ACK", "MISSION_ACK", "MISSION_REQUEST", "MISSION_REQUEST_INT",
+                  "STATUSTEXT", "GPS_GLOBAL_ORIGIN")
 
 
 class OutPublisher:

@@ -235,3 +235,74 @@ def test_a_stuck_links_inbox_is_bounded_in_bytes_and_keeps_heartbeats_acks_and_a
     assert [t for t in kept if t != "LOCAL_POSITION_NED"] == [t for t in sent if t != "LOCAL_POSITION_NED"], kept
     assert kept.count("LOCAL_POSITION_NED") == sent.count("LOCAL_POSITION_NED") - refused
     assert station_seen == ["COMMAND_LONG"]
+
+
+def test_a_mission_upload_acked_while_the_inbox_is_full_is_no_takeover(tmp_path, monkeypatch):
+    """A ground station uploads a mission while the link's thread is held and the inbox is at
+    its byte bound: the vehicle's MISSION_REQUEST_INT to the station, which tells the upload's
+    MISSION_ACK from a guided waypoint's (a takeover), is kept in the reserve with the ack, so
+    the upload is no takeover once the thread goes on (before, the request was refused at the
+    door as telemetry and the ack, kept, paused the vehicle by its operator)."""
+    bound = 64 << 10
+    monkeypatch.setattr(daemon, "INBOX_BYTES", bound)
+    pair = open_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), heartbeat_timeout=3.0, backlog_grace=GRACE)
+    vehicle = None
+    try:
+        with Service(config, session=pair.a) as svc:
+            link, vs = svc.links[1], svc.core.vehicles[1]
+            consumer = SlowConsumer(link)
+            vehicle = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
+            assert vehicle.wait_for_peer(10.0)
+            t0 = time.monotonic()
+
+            def ms() -> int:
+                return 1000 + int(1000 * (time.monotonic() - t0))
+
+            def guided() -> None:   # GUIDED, armed
+                vehicle.send(vehicle.mav.heartbeat_encode(10, 3, 1 | 128, 15, 4))
+
+            def ready() -> bool:
+                guided()
+                vehicle.send(vehicle.mav.local_position_ned_encode(ms(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+                return vs.link == "ready" and svc.core.mission == "running"
+
+            assert wait_until(ready, 20, interval=0.2), (vs.link, svc.core.mission)
+            consumer.stall()
+            guided()   # the message the thread is held on
+            assert consumer.held.wait(10), "the link's thread never took a message"
+            for i in range(1500):   # past the bound from about the 370th
+                if i % 50 == 0:
+                    guided()
+                else:
+                    vehicle.send(vehicle.mav.local_position_ned_encode(ms(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+                time.sleep(0.0005)
+
+            def refused_smallest() -> bool:   # a frame of an all-zero payload (13 bytes) refused: no room left
+                before = link.stats["inbox_full"]
+                vehicle.send(vehicle.mav.system_time_encode(0, 0))
+                return bool(wait_until(lambda: link.stats["inbox_full"] > before, 0.5))
+
+            assert wait_until(refused_smallest, 20, interval=0), (link.stats, link.backlog)
+            came = link.backlog["queued"] + link.stats["inbox_full"]   # frames kept or refused at the door
+            # the upload of a one-item mission by system 255: the vehicle asks for the item, then acks
+            vehicle.send(vehicle.mav.mission_request_int_encode(255, 190, 0, 0))
+            vehicle.send(vehicle.mav.mission_ack_encode(255, 190, 0, 0))
+            guided()
+            # all three at the door before the thread goes on (one that came after would find room)
+            assert wait_until(lambda: link.backlog["queued"] + link.stats["inbox_full"] == came + 3, 10), \
+                (link.backlog, link.stats)
+            consumer.resume()
+            assert wait_until(lambda: link.backlog["queued"] == 0, 20), link.backlog
+            assert wait_until(lambda: svc.core.counters["mavlink.MISSION_ACK"] == 1, 10), dict(svc.core.counters)
+            counters = svc.core.all_counters()
+            control, reason = vs.control, vs.control_reason
+    finally:
+        if vehicle is not None:
+            vehicle.close()
+        pair.b.close()
+        pair.a.close()
+    assert counters["link.1.inbox_full"] > 0, counters
+    assert counters.get("mavlink.MISSION_REQUEST_INT") == 1, counters   # kept in the reserve, decoded
+    assert control == "service", reason
+    assert counters.get("vehicle.paused_by_operator", 0) == 0, counters
