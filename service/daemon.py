@@ -251,6 +251,7 @@ class Service:
         self._requests: collections.deque = collections.deque()
         self._requests_lock = threading.Lock()
         self._urgent = 0            # stops and pauses in the lane
+        self._in_hand = 0           # 1 while the worker handles a request it took out of the lane
         self._inputs_handled = 0    # inputs the worker took off its queue and handled
         self.requests_ahead = 0     # requests taken ahead of inputs put before them (with a stop or pause)
         self._queue: queue.Queue = InputQueue(MAX_QUEUE, MAX_QUEUE_BYTES)
@@ -893,7 +894,8 @@ class Service:
         queued before it; a stop or pause (:func:`is_urgent`) at the worker's next step, ahead
         of them, and never refused for a full input queue (it only makes the service do less,
         so the inputs that came before it are as well handled after). Any other request that
-        finds the worker's queue full, and any that finds the lane full, is refused at once
+        finds the worker's queue full, and any that finds the lane full (MAX_REQUESTS, the starts
+        and resumes waiting for their vehicles' frames counted in it), is refused at once
         (nothing done, counted): ask again."""
         urgent = is_urgent(name, payload)
         with self._queries_lock:
@@ -902,8 +904,10 @@ class Service:
             self._queries[qid] = (time.monotonic(), name, query)
         why = None
         with self._requests_lock:
-            if len(self._requests) >= MAX_REQUESTS - (0 if urgent else URGENT_RESERVE):
-                why = f"{len(self._requests)} requests wait for the worker: ask again"
+            # the starts and resumes waiting for their vehicles' frames (_commands) wait for it too
+            waiting = len(self._requests) + self._in_hand + len(self._commands)
+            if waiting >= MAX_REQUESTS - (0 if urgent else URGENT_RESERVE):
+                why = f"{waiting} requests wait for the worker: ask again"
             elif not urgent and self._queue.full():
                 why = f"the worker is behind on its input ({self._queue.qsize()} inputs queued): ask again"
             else:
@@ -930,10 +934,14 @@ class Service:
                 if ahead and not self._urgent:
                     return
                 self._requests.popleft()
+                self._in_hand = 1   # until it is answered or waits in _commands
                 self._urgent -= urgent
             if ahead:
                 self.requests_ahead += 1
-            self._handle(core, ("query", name, query, payload, qid), time.monotonic())
+            try:
+                self._handle(core, ("query", name, query, payload, qid), time.monotonic())
+            finally:
+                self._in_hand = 0
 
     def _take_query(self, qid: int) -> float | None:
         """Take request ``qid`` to answer it: its arrival (monotonic s), None if it was answered

@@ -255,3 +255,48 @@ def test_which_requests_wait_for_the_frames_before_them(tmp_path, name, request_
         assert rig.core.command_order("mission", b"") is None   # a status read
     finally:
         rig.journal.close()
+
+
+class RawRequest(Request):
+    """A :class:`Request` whose ``reply`` is the service's answer, an error reply's included
+    ({"ok": false, "error": ...})."""
+
+    def _run(self, session, payload) -> None:
+        try:
+            for r in session.get(MISSION, payload=json.dumps(payload).encode(), timeout=10.0):
+                self.reply = json.loads((r.ok or r.err).payload.to_bytes())
+                break
+        finally:
+            self.done.set()
+
+
+def test_resumes_waiting_for_their_frames_count_in_the_requests_bound(rig, monkeypatch):
+    """Resumes waiting for the frames before them (the link's thread held) are requests waiting
+    for the worker: they count in MAX_REQUESTS, so a flood of them is refused at once past
+    the lane's common places and a stop still finds its reserve (before, each left the lane
+    for the wait and made room for the next: as many waited as came, and the stop answered
+    every one of them before itself)."""
+    svc, consumer, autopilot, pair = rig
+    monkeypatch.setattr(daemon, "MAX_REQUESTS", 8)
+    monkeypatch.setattr(daemon, "URGENT_RESERVE", 2)
+    common = daemon.MAX_REQUESTS - daemon.URGENT_RESERVE
+    resumes: list[RawRequest] = []
+    with autopilot.quiet():
+        _held(svc, consumer, autopilot)
+        for _ in range(common + 4):
+            resumes.append(RawRequest(pair.b, {"command": "resume", "vehicle": 1}))
+            # the worker holds it (it waits for the held frame), or it was refused at once
+            assert wait_until(lambda: resumes[-1].done.is_set()
+                              or svc.snapshot().get("commands_waiting") == len(resumes), 10), \
+                svc.snapshot().get("commands_waiting")
+        refused = [i for i, r in enumerate(resumes) if r.done.is_set()]
+        waiting = svc.snapshot().get("commands_waiting")
+        stop = RawRequest(pair.b, {"command": "stop"})
+        assert stop.done.wait(10), "the stop was not answered"
+        consumer.resume()
+    assert waiting == common, waiting
+    assert refused == list(range(common, common + 4)), [r.reply for r in resumes]
+    assert all("requests wait for the worker: ask again" in resumes[i].reply["error"] for i in refused), \
+        [resumes[i].reply for i in refused]
+    assert stop.reply["ok"] and stop.reply["mission"]["state"] == "stopped", stop.reply
+    assert all(r.done.wait(10) and r.reply["ok"] for r in resumes[:common]), [r.reply for r in resumes]
