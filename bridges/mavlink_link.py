@@ -87,6 +87,8 @@ INBOX_OVERHEAD = 169
 #: without them a guided waypoint's, a takeover), so they are kept with it
 KEPT_WHEN_FULL = ("HEARTBEAT", "COMMAND_ACK", "MISSION_ACK", "MISSION_REQUEST", "MISSION_REQUEST_INT",
                   "STATUSTEXT", "GPS_GLOBAL_ORIGIN")
+#: s between two log lines of a link refusing frames at its inbox's byte bound, while it refuses
+INBOX_WARN_INTERVAL = 10.0
 
 
 class OutPublisher:
@@ -249,6 +251,7 @@ class MavlinkLink:
         self._bytes_lock = threading.Lock()
         #: monotonic s a sample was last refused at the byte bound (None: never)
         self.inbox_full_at: float | None = None
+        self._inbox_warned_at: float | None = None   # ... and last said in the log (INBOX_WARN_INTERVAL)
         self._messages: queue.Queue[Any] | None = queue.Queue(maxsize=queue_size) if recv_queue else None
         self._closed = threading.Event()
         self._matched = threading.Event()
@@ -572,7 +575,8 @@ class MavlinkLink:
             if cost > room:
                 self._count("dropped")
                 self._count("inbox_full")
-                if self.inbox_full_at is None or item[2] - self.inbox_full_at > 10.0:
+                if self._inbox_warned_at is None or item[2] - self._inbox_warned_at > INBOX_WARN_INTERVAL:
+                    self._inbox_warned_at = item[2]
                     logger.warning("MAVLink link %s for vehicle %d: its inbox holds %d bytes, the bound: "
                                    "frames refused (%d so far)", self.side, self.vehicle, self._queued_bytes,
                                    self._stats["inbox_full"])

@@ -292,3 +292,23 @@ def test_a_ground_station_started_beside_a_running_vehicle_gets_none_of_its_old_
             gcs.close()
     finally:
         vehicle.close()
+
+
+def test_frames_refused_at_the_inbox_bound_are_said_every_ten_seconds_while_it_lasts(zenoh_session, caplog):
+    """A link whose inbox stays at its byte bound (its thread never takes a frame) refuses a
+    frame a second for 35 s of arrivals: the warning comes again every 10 s of refusals with
+    the count so far, not only once for the whole stall (each refusal pushed the next warning
+    10 s past itself, so a steady stream of refusals was said once)."""
+    link = MavlinkLink(zenoh_session, 1, side="gcs", source_system=255, source_component=190,
+                       recv_queue=False, inbox_size=0, inbox_bytes=1)
+    try:
+        frame = bytes(link.mav.local_position_ned_encode(1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(link.mav))
+        with caplog.at_level("WARNING", logger="robustloc.bridges.mavlink_link"):
+            for second in range(36):   # the arrivals a Zenoh callback stamps, one a second
+                link._to_inbox((frame, False, 1000.0 + second, 0.0, False))
+        said = [r.getMessage() for r in caplog.records if "frames refused" in r.getMessage()]
+        assert link.stats["inbox_full"] == 36
+        assert len(said) == 4, said   # at 0, 11, 22 and 33 s
+        assert said[-1].endswith("(34 so far)"), said
+    finally:
+        link.close()
