@@ -52,10 +52,14 @@ def register(sub: Any) -> None:
                    help="give up (exit 1) when nothing has come in S s (default: keep waiting, and say so on "
                         "stderr after --timeout s)")
     c = what.add_parser("config", help="read or change the runtime config")
-    c.add_argument("action", choices=("get", "set"))
-    c.add_argument("changes", nargs="*", metavar="KEY=VALUE", help="for set: values in JSON (strings may be bare)")
+    # metavars name them in argparse's refusals as --help shows them (not by their dests); a
+    # default makes the KEY=VALUEs optional there too (set's need of one is run's to say)
+    c.add_argument("action", choices=("get", "set"), metavar="{get,set}")
+    c.add_argument("changes", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="for set: values in JSON (strings may be bare)")
     m = what.add_parser("mission", help="start, pause, resume, stop or status")
-    m.add_argument("mission_command", choices=MISSION_COMMANDS)   # not "command": the CLI's own
+    m.add_argument("mission_command", choices=MISSION_COMMANDS,   # not "command": the CLI's own
+                   metavar="{" + ",".join(MISSION_COMMANDS) + "}")
     m.add_argument("--vehicle", type=int, help="with resume: hand this vehicle back from its operator")
     p.set_defaults(func=run)
 

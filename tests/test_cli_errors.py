@@ -157,7 +157,11 @@ def test_a_full_disk_stops_serve_with_one_line_and_no_traceback(tmp_path, capsys
     (["sim", "--param", "SIM_BRG_ERR=abc"], "robustloc sim: error: argument --param: parameter SIM_BRG_ERR"),
     (["sim", "--param", "SIM_BRG_ERR=nan"], "robustloc sim: error: argument --param: parameter SIM_BRG_ERR: 'nan' is not a finite"),
     (["demo", "--bogus", "--out", "{tmp}/out"], "robustloc demo: error: unrecognized arguments: --bogus"),
-    (["client", "config", "bogus"], "robustloc client config: error: argument action: invalid choice"),
+    (["client", "config", "bogus"], "robustloc client config: error: argument {get,set}: invalid choice: 'bogus'"),
+    # named as --help shows them, not by their dests ("action", "mission_command")
+    (["client", "config"], "robustloc client config: error: the following arguments are required: {get,set} ("),
+    (["client", "mission"],
+     "robustloc client mission: error: the following arguments are required: {start,pause,resume,stop,status} ("),
     (["nosuch"], "robustloc: error: argument COMMAND: invalid choice: 'nosuch'"),
     (["router", "--zenoh-mode", "peer"], "robustloc router: error: argument --zenoh-mode: invalid choice: 'peer'"),
 ])
