@@ -61,9 +61,12 @@ def add_allow_unknown(p: argparse.ArgumentParser) -> None:
 
 def register(sub: Any) -> None:
     p = sub.add_parser("serve")
-    p.add_argument("--config", help="service TOML file (every key has a default; see README)")
-    p.add_argument("--journal", help="SQLite journal path")
-    p.add_argument("--vehicle", type=int, action="append", dest="vehicles", help="vehicle system id (repeatable)")
+    p.add_argument("--config", help="service TOML file (every key has a default: docs/configuration.md, "
+                                    "--print-config)")
+    defaults = ServiceConfig()
+    p.add_argument("--journal", help=f"SQLite journal path (default {defaults.journal})")
+    p.add_argument("--vehicle", type=int, action="append", dest="vehicles",
+                   help=f"vehicle system id (repeatable; default {', '.join(map(str, defaults.vehicles))})")
     p.add_argument("--prefix", help="Zenoh key prefix (default robustloc)")
     p.add_argument("--scenario", help="noise-model preset or TOML (default paper-2016)")
     p.add_argument("--lag", type=int, help="fixed-lag window of the graph, updates (default 5)")
