@@ -1,7 +1,8 @@
 """The docs as a user reads them: every link and anchor resolves, every flag of every command
 is named in docs/configuration.md's section of that command (and every flag a section names
 exists), every shell command the docs show is one the real parser takes, and the SITL's
-parameter list names every parameter the SITL has. (Every service.toml key with its default:
+parameter list names every parameter the SITL has, and every payload field is named where its readers
+look (docs/api.md; the truth record: sim/README.md). (Every service.toml key with its default:
 tests/test_deployment.py.)"""
 
 from __future__ import annotations
@@ -166,3 +167,32 @@ def test_sim_readme_names_every_sitl_parameter():
     names = [p.name for p in default_params(PRESETS["paper-2016"], 1)]
     assert len(names) > 20
     assert [n for n in names if f"`{n}`" not in text] == []
+
+
+def _fields(schema: dict, defs: dict, path: tuple[str, ...] = ()) -> set[tuple[str, ...]]:
+    """Every property path of a JSON Schema (through $ref, oneOf / anyOf and maps' values)."""
+    if "$ref" in schema:
+        schema = defs[schema["$ref"].rsplit("/", 1)[-1]]
+    out: set[tuple[str, ...]] = set()
+    for alternative in (*schema.get("oneOf", ()), *schema.get("anyOf", ())):
+        out |= _fields(alternative, defs, path)
+    for name, sub in schema.get("properties", {}).items():
+        out |= {(*path, name)} | _fields(sub, defs, (*path, name))
+    if isinstance(schema.get("additionalProperties"), dict):
+        out |= _fields(schema["additionalProperties"], defs, (*path, "*"))
+    return out
+
+
+@pytest.mark.parametrize("schema", sorted(p.name for p in (ROOT / "docs" / "schemas").glob("*.schema.json")))
+def test_every_field_of_every_payload_is_named_where_its_readers_look(schema):
+    """docs/api.md names each field of the service's payloads and replies, sim/README.md
+    each of the SITL's truth record, quoted (`field` or "field")."""
+    import json
+
+    loaded = json.loads((ROOT / "docs" / "schemas" / schema).read_text())
+    fields = _fields(loaded, loaded.get("$defs", {}))
+    assert len(fields) >= 5, fields
+    page = ROOT / ("sim/README.md" if schema.startswith("truth") else "docs/api.md")
+    text = page.read_text()
+    missing = sorted(".".join(f) for f in fields if not re.search(rf"[`\"]{re.escape(f[-1])}[`\"]", text))
+    assert not missing, f"{page.relative_to(ROOT)} does not name {missing}"
