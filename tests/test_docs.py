@@ -125,24 +125,37 @@ def test_every_flag_of_every_command_is_in_its_section_of_configuration_md_and_n
     assert not unknown, f"docs/configuration.md names flags these commands do not have: {unknown}"
 
 
-def _shown_commands() -> list[tuple[str, str]]:
-    """Every ``robustloc …`` command line of the pages' shell blocks (```sh; a synopsis with
-    ``[--flag …]`` and what a command prints, ``robustloc serve: …``, are not commands)."""
+def _shown_commands() -> list[tuple[str, str, bool]]:
+    """Every ``robustloc …`` command line of the pages' shell blocks (```sh), and whether it is
+    a synopsis (``[--flag …]``, its indented continuation lines joined to it); what a command
+    prints (``robustloc serve: …``) is not a command."""
     found = []
     for page in PAGES:
         for block in re.findall(r"^ *```(?:sh|bash|shell|console)\n(.*?)^ *```", page.read_text(), flags=re.S | re.M):
-            for line in re.sub(r"\s*\\\n\s*", " ", block).splitlines():
+            block = re.sub(r"\n\s+(?=\[)", " ", re.sub(r"\s*\\\n\s*", " ", block))
+            for line in block.splitlines():
                 m = re.search(r"(?:^|\$ |&& |; )(?:\S*/)?robustloc ((?:-v+ )?[a-z][a-z]+(?: .*)?)$", line.strip())
-                if not m or "[--" in line or " ... " in f"{m.group(1)} ":
-                    continue
-                found.append((str(page.relative_to(ROOT)), re.split(r" #| > | \| |\s{2,}", m.group(1))[0]))
+                if m:
+                    synopsis = "[--" in line or " ... " in f"{m.group(1)} "
+                    command = m.group(1) if synopsis else re.split(r" #| > | \| |\s{2,}", m.group(1))[0]
+                    found.append((str(page.relative_to(ROOT)), command, synopsis))
     return found
 
 
 def test_every_shell_command_the_docs_show_is_one_the_parser_takes():
+    """A command line parses; a synopsis names only flags its command has."""
     parser, shown, refused = _parser(), _shown_commands(), []
-    assert len(shown) >= 20 and any(page == "README.md" for page, _ in shown), shown
-    for page, line in shown:
+    flags = _flags(parser)
+    assert len(shown) >= 20 and any(page == "README.md" for page, _, _ in shown), shown
+    assert sum(synopsis for _, _, synopsis in shown) >= 2, shown
+    for page, line, synopsis in shown:
+        if synopsis:
+            words = line.split()
+            path = tuple(words[:2]) if tuple(words[:2]) in flags else tuple(words[:1])
+            unknown = set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", line)) - flags.get(path, set()) - flags[()]
+            if unknown:
+                refused.append(f"{page}: {line}: no {sorted(unknown)}")
+            continue
         try:
             _args, extra = parser.parse_known_args(shlex.split(line))
             if extra:
