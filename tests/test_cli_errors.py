@@ -180,6 +180,13 @@ def test_help_is_still_argparses(capsys):
     assert stop.value.code == 0 and capsys.readouterr().out.startswith("usage: robustloc demo")
 
 
+def test_no_command_prints_the_help_on_stderr_and_exits_2(capsys):
+    """docs/configuration.md#command-line: the one command line that is not one line."""
+    assert main([]) == 2 and main(["-v"]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("usage: robustloc [-h]") == 2 and "serve" in err
+
+
 def _help(capsys, *argv: str) -> str:
     with pytest.raises(SystemExit):
         main([*argv, "--help"])
