@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import re
 import sys
 import threading
 import tomllib
@@ -39,6 +40,10 @@ from robustloc.signals import restore_signals, stop_on_signals
 log = logging.getLogger(__name__)
 
 WAIT_REPORT = 5.0   # s between "waiting for the heartbeat of ..." lines while a vehicle is not heard
+#: mission states in which nothing is driven: the waiting line is said when it changes, not repeated
+ENDED = (Mission.COMPLETED, Mission.STOPPED)
+#: what of a waiting line changes with time or with who else connects: not a change to say again
+_WAITING_NOISE = re.compile(r"its last heartbeat \d+ s ago|connected to \d+ peer\(s\), \d+ router\(s\)")
 #: a restore's EXTEND_TIMEOUT_USEC, in the restore's report intervals: how long a replay may
 #: go without a report (one event that long) before systemd takes it for hung
 RESTORE_EXTEND = 6
@@ -163,6 +168,7 @@ def run_serve(args: argparse.Namespace) -> int:
             sdnotify.notify(f"READY=1\nSTATUS=serving vehicles {list(config.vehicles)}")
             watchdog = sdnotify.watchdog_interval()
             next_report = time.monotonic() + WAIT_REPORT
+            lines = OperatorLines(svc.core.mission)
             next_ping = time.monotonic()
             last_health = None
             while not stop.wait(0.2):
@@ -178,9 +184,14 @@ def run_serve(args: argparse.Namespace) -> int:
                     if health_gist(text) != last_health:
                         view.log_line(level, text)
                         last_health = health_gist(text)
+                ended = lines.mission_ended(svc.core.mission, svc.core.mission_reason, config.on_complete)
+                if ended:
+                    print(ended, flush=True)
+                    if view is not None:
+                        view.log_line("info", ended)
                 if time.monotonic() >= next_report:
                     next_report = time.monotonic() + WAIT_REPORT
-                    report = svc.waiting_report()
+                    report = lines.waiting(svc.waiting_report(), svc.core.mission)
                     if report:
                         log.warning("%s", report)
                         if view is not None:
@@ -194,6 +205,40 @@ def run_serve(args: argparse.Namespace) -> int:
         restore_signals(old)
     print("robustloc serve: stopped cleanly", flush=True)
     return 0
+
+
+class OperatorLines:
+    """What serve's loop tells an operator of the mission and of its vehicles' links: one
+    line when the mission ends (completed or stopped) while it serves; the waiting line
+    (:meth:`Service.waiting_report`) every WAIT_REPORT s while the mission may still drive
+    a vehicle, and once it has ended only when it changes (a vehicle lost, heard again, lost
+    again; not its growing age nor the count of peers): a finished mission's rover switched
+    off is said once, not every WAIT_REPORT s for as long as the service runs."""
+
+    def __init__(self, mission: Mission) -> None:
+        self._mission = mission   # a journal's completed mission is said by override_warnings
+        self._said: str | None = None
+
+    def mission_ended(self, mission: Mission, reason: str, on_complete: str) -> str | None:
+        """The line for a mission that has just ended, or None."""
+        was, self._mission = self._mission, mission
+        if mission == was or mission not in ENDED:
+            return None
+        then = (f"on_complete {on_complete} to each vehicle it drives and reaches" if on_complete != "none"
+                else "its vehicles are left as they are (on_complete none)")
+        return (f"robustloc serve: mission {mission} ({reason}): {then}; no vehicle is commanded any more, "
+                "a lost one is said once")
+
+    def waiting(self, report: str | None, mission: Mission) -> str | None:
+        """``report`` if it is to be said now, else None."""
+        if mission not in ENDED:
+            self._said = None
+            return report
+        gist = None if report is None else _WAITING_NOISE.sub("_", report)
+        if gist == self._said:
+            return None
+        self._said = gist
+        return report
 
 
 def _restore_progress(done: int, total: int, within: float) -> None:

@@ -17,13 +17,15 @@ import time
 import numpy as np
 import zenoh
 import zenoh.ext
-from conftest import free_port, wait_service_reachable, wait_until, zenoh_config
+from conftest import free_port, query_json, wait_service_reachable, wait_until, zenoh_config
 from test_service import Mission
 from test_sim_mavproxy import Lines
 
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Estimate, Plan
+from robustloc.service.cli import WAIT_REPORT, OperatorLines
 from robustloc.service.daemon import Service
+from robustloc.service.vehicles import Mission as MissionState
 
 SERVICE_KEYS = sorted(keys.service_queryable("robustloc", n) for n in keys.SERVICE_QUERYABLES)
 
@@ -96,6 +98,76 @@ def test_get_returns_each_queryable_under_its_own_key_and_the_latest_estimate_an
     assert budget[0]["ok"] is False and "the mission is completed" in budget[0]["error"], budget
     assert state["mission"]["max_steps"] == 4
     assert not after["resume"][0]["ok"] and "already completed" in after["resume"][0]["error"], after
+
+
+def test_serve_says_a_completed_mission_and_its_lost_vehicle_once(tmp_path):
+    """serve and the SITL over Zenoh: the mission's end is one line on stdout; the SITL
+    switched off after it, the vehicle's loss is one line on stderr, not one every
+    WAIT_REPORT s for as long as the service runs (nothing is driven any more)."""
+    port = free_port()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    serve = subprocess.Popen([sys.executable, "-m", "robustloc", "serve", "--journal", str(tmp_path / "j.db"),
+                              "--vehicle", "1", "--max-steps", "2", "--zenoh-listen", f"tcp/127.0.0.1:{port}"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    sim = None
+    try:
+        out, err = Lines(serve.stdout), Lines(serve.stderr)
+        assert out.wait_for("robustloc serve: prefix robustloc", 60), (out.lines, err.lines)
+        sim = subprocess.Popen([sys.executable, "-m", "robustloc", "sim", "--vehicle", "1", "--seed", "1",
+                                "--zenoh-connect", f"tcp/127.0.0.1:{port}"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        assert out.wait_for("robustloc serve: mission completed (step budget met", 120), (out.lines, err.lines)
+        assert any("on_complete hold to each vehicle it drives" in line for line in out.lines), out.lines
+        sim.terminate()
+        assert sim.wait(timeout=30) is not None
+        assert err.wait_for("vehicle 1 lost: its last heartbeat", 30), err.lines
+        with zenoh.open(zenoh_config(connect=(f"tcp/127.0.0.1:{port}",))) as client:
+            def silent_for() -> float:
+                age = query_json(client, "robustloc/service/state")["vehicles"]["1"]["heartbeat_age"]
+                return age if age is not None else 0.0
+            # three report intervals past the loss (the service's own clock): the line once
+            assert wait_until(lambda: silent_for() >= 3 * WAIT_REPORT + 3.0, 60), silent_for()
+        waiting = [line for line in err.lines if "waiting for the heartbeat of vehicle 1" in line]
+        assert len(waiting) == 1, err.lines
+        assert out.lines.count(next(x for x in out.lines if "mission completed" in x)) == 1, out.lines
+        serve.send_signal(signal.SIGTERM)
+        assert serve.wait(timeout=30) == 0, err.lines
+    finally:
+        for p in (sim, serve):
+            if p is not None and p.poll() is None:
+                p.kill()
+
+
+def test_operator_lines_repeat_the_waiting_line_only_while_the_mission_may_drive():
+    lines = OperatorLines(MissionState.IDLE)
+    template = ("waiting for the heartbeat of vehicle 1 on k (vehicle 1 lost: its last heartbeat {} s ago; ...); "
+                "zenoh peer; connected to {} peer(s), 0 router(s)")
+
+    def lost(age: int, peers: int = 0) -> str:
+        return template.format(age, peers)
+
+    # before and during a mission: every report is said
+    assert [lines.waiting(lost(n), MissionState.RUNNING) for n in (4, 9)] == [lost(4), lost(9)]
+    assert lines.mission_ended(MissionState.RUNNING, "autostart", "hold") is None
+    ended = lines.mission_ended(MissionState.COMPLETED, "step budget met: 2 steps per vehicle", "hold")
+    assert ended == ("robustloc serve: mission completed (step budget met: 2 steps per vehicle): on_complete hold "
+                     "to each vehicle it drives and reaches; no vehicle is commanded any more, a lost one is said once")
+    assert lines.mission_ended(MissionState.COMPLETED, "step budget met: 2 steps per vehicle", "hold") is None
+    # ended: said once per change, its growing age and a client's connecting aside
+    assert lines.waiting(lost(14), MissionState.COMPLETED) == lost(14)
+    assert lines.waiting(lost(19), MissionState.COMPLETED) is None
+    assert lines.waiting(lost(24, peers=1), MissionState.COMPLETED) is None
+    assert lines.waiting(None, MissionState.COMPLETED) is None          # heard again: nothing to say
+    assert lines.waiting(lost(3), MissionState.COMPLETED) == lost(3)   # lost again: said
+    other = lost(8).replace("vehicle 1 on k", "vehicles 1, 2 on k, k2")
+    assert lines.waiting(other, MissionState.COMPLETED) == other
+    # a mission started again: every report again
+    assert [lines.waiting(lost(n), MissionState.RUNNING) for n in (4, 9)] == [lost(4), lost(9)]
+    # a journal's completed mission (said at start by override_warnings) is not said again
+    assert OperatorLines(MissionState.COMPLETED).mission_ended(MissionState.COMPLETED, "r", "hold") is None
+    stopped = OperatorLines(MissionState.PAUSED).mission_ended(MissionState.STOPPED, "request", "none")
+    assert stopped == ("robustloc serve: mission stopped (request): its vehicles are left as they are "
+                       "(on_complete none); no vehicle is commanded any more, a lost one is said once")
 
 
 def test_serve_honours_zenoh_config_and_says_what_it_waits_for(tmp_path):
