@@ -13,7 +13,11 @@ A real sensor replaces :func:`read_sensor` (one azimuth, rad, from +x = north to
 east in ``world`` frame, or from the vehicle's heading in ``body`` frame). Each bearing is
 stamped with the sensor computer's Unix time (``"clock": "unix"``); the service ties it to
 the vehicle's boot clock through the vehicle's SYSTEM_TIME, so this computer's clock must be
-synchronised with the autopilot's GPS time (NTP or PPS), to a few ms.
+synchronised with the autopilot's GPS time (NTP or PPS), to a few ms. Bearings go out through
+the project's bearing publisher (:func:`robustloc.bridges.zenoh_session.declare_bearing_publisher`):
+one put before the service's subscription reached this session, or while the service is down,
+comes back to it from the cache. Start it after the service: a bearing taken before the
+service heard the vehicle is handed over too, and refused, counted (nothing places it).
 
 Two stand-ins for a sensor, for trying the chain end to end:
 
@@ -44,7 +48,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing
-from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.bridges.zenoh_session import ZenohSettings, declare_bearing_publisher, open_session
 from robustloc.errors import RobustlocError
 
 
@@ -79,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     except RobustlocError as exc:   # a bad locator, a port Zenoh cannot reach: one line
         print(f"bearing_publisher: error: {exc}", file=sys.stderr)
         return 1
-    pub = s.declare_publisher(keys.bearing(args.prefix, args.vehicle))
+    pub = declare_bearing_publisher(s, keys.bearing(args.prefix, args.vehicle))
     sent = [0]
     done = threading.Event()
     rng = random.Random()

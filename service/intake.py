@@ -190,6 +190,8 @@ class BearingIntake:
                                             f"> reorder window {self.config.reorder_window} s{hint}")
             return
         if b.time < vs.first_pose_time - self.config.reorder_window:
+            # nothing places it; a sensor started before the service has a cache of such ones
+            hint = "" if unix_time is None else _unix_clock_hint(b, before_first_position=True)
             self._refuse_bearing(b.vehicle, f"{stamp} predates vehicle {b.vehicle}'s first position "
                                             f"({vs.first_pose_time:.3f} s){hint}")
             return
@@ -482,10 +484,14 @@ def _reach(vs: VehicleState) -> float:
     return HOLD_LEAD + (vs.telemetry_period() or UNKNOWN_TELEMETRY_PERIOD)
 
 
-def _unix_clock_hint(b: Bearing) -> str:
+def _unix_clock_hint(b: Bearing, before_first_position: bool = False) -> str:
     """The end of a refusal of a Unix-stamped bearing for its time: where its stamp fell on the
-    vehicle's boot clock, and the usual cause (the sensor's clock off the autopilot's GPS time)."""
-    return (f" (mapped through its SYSTEM_TIME to {_seconds(b.time)} s on its boot clock): is the "
+    vehicle's boot clock, and the usual cause (the sensor's clock off the autopilot's GPS time);
+    ``before_first_position``: or, as likely, a bearing taken before the service heard the
+    vehicle, from the cache of a sensor started before it (declare_bearing_publisher's)."""
+    also = ("taken before the service heard the vehicle (the cache of a sensor started before the "
+            "service: nothing places it), or " if before_first_position else "")
+    return (f" (mapped through its SYSTEM_TIME to {_seconds(b.time)} s on its boot clock): {also}is the "
             f"clock of sensor {b.sensor!r} synchronised with the autopilot's GPS time?")
 
 

@@ -44,16 +44,21 @@ def test_the_ardupilot_recipe_runs_as_written(tmp_path):
         out = Lines(gcs.stdout)
         assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
         # 2. the service (listening) and the bridge
-        run(ROBUSTLOC + ["serve", "--scenario", "field-100m", "--vehicle", "1", "--journal", "field.db",
-                         "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--max-steps", "400"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        serve = Lines(run(ROBUSTLOC + ["serve", "--scenario", "field-100m", "--vehicle", "1", "--journal", "field.db",
+                                       "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--max-steps", "400"],
+                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True).stdout)
+        # the bridge once the service runs, as a person types it after the service's line: the
+        # sensor below, started before the service, would have bearings of before the service
+        # heard the vehicle, which its publisher's cache hands the service and nothing places
+        assert serve.wait_for("robustloc serve: prefix robustloc", 60), serve.lines
         run(ROBUSTLOC + ["bridge", "udp", "--endpoint", f"udpin:127.0.0.1:{bridge_port}", "--endpoint-role", "vehicle",
                          "--vehicle", "1", "--zenoh-listen", f"tcp/127.0.0.1:{zbridge}",
                          "--zenoh-connect", f"tcp/127.0.0.1:{zport}"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        # 3. bearings: the example publisher (it listens nowhere) with a beacon at the field's
-        # source, connected to the service (its bearings) and the bridge (the vehicle's position),
-        # started once the bridge listens, as a person types it after the bridge's line
+        # 3. bearings: the example publisher (it listens nowhere; its bearings through the
+        # project's bearing publisher) with a beacon at the field's source, connected to the
+        # service (its bearings) and the bridge (the vehicle's position), started once the
+        # bridge listens, as a person types it after the bridge's line
         assert wait_until(lambda: zbridge in listening_ports(), 60), "the bridge does not listen"
         run([sys.executable, str(ROOT / "examples" / "bearing_publisher.py"), "--connect", f"tcp/127.0.0.1:{zport}",
              "--connect", f"tcp/127.0.0.1:{zbridge}", "--vehicle", "1", "--beacon", "100,40"],

@@ -5,13 +5,17 @@ from __future__ import annotations
 import contextlib
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import zenoh
 from conftest import free_port, open_zenoh_pair, wait_until, zenoh_config
 
+from robustloc.bridges import keys
+from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing, MessageError
+from robustloc.bridges.zenoh_session import declare_bearing_publisher
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
@@ -187,3 +191,46 @@ def test_a_unix_bearing_that_waited_for_the_first_position_is_refused_in_the_sen
         assert core.counters["rejected.bearing"] == 1
         assert reason.startswith(f"Unix time {unix - 3600.0:.3f} s predates vehicle 1's first position"), reason
         assert "synchronised with the autopilot's GPS time" in reason, reason
+        # or as likely, a sensor's cache of before the service heard the vehicle
+        assert "taken before the service heard the vehicle" in reason, reason
+
+
+def test_a_sensor_started_before_the_service_has_its_older_bearings_refused_counted_over_zenoh(tmp_path):
+    """A sensor publishing through the project's bearing publisher, started before the
+    service: its cache hands the service (history) a bearing taken 10 s before the service
+    heard the vehicle. Nothing places it (no pose of that time): refused, counted once, its
+    reason naming that cause as well as the clock; a bearing taken after is accepted."""
+    from test_backlog import open_pair
+
+    pair = open_pair()
+    link = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
+    sensor = declare_bearing_publisher(pair.b, keys.bearing("robustloc", 1))
+    unix = time.time()   # at the vehicle's boot time 20 s
+
+    def bearing(t: float, seq: int) -> bytes:
+        return Bearing(vehicle=1, time=t, azimuth=1.0, frame="world", sigma=0.1, clock="unix", seq=seq,
+                       sensor="example").to_bytes()
+
+    try:
+        sensor.put(bearing(unix - 10.0, 0))   # before the service runs
+        config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+        with Service(config, session=pair.a) as svc:
+            c, vs = svc.core.counters, svc.core.vehicles[1]
+            link.send(link.mav.system_time_encode(int(unix * 1e6), 20000))
+            link.send(link.mav.attitude_encode(20000, 0, 0, 0.0, 0, 0, 0))
+            for ms in (20000, 20250):
+                link.send(link.mav.local_position_ned_encode(ms, 0.0, 0.0, 0, 0, 0, 0))
+            assert wait_until(lambda: c["rejected.bearing"] == 1, 20), (dict(c), list(svc.core.rejections))
+            reason = svc.core.rejections[-1].reason
+            assert reason.startswith(f"Unix time {unix - 10.0:.3f} s predates vehicle 1's first position "
+                                     "(20.000 s)"), reason
+            assert "taken before the service heard the vehicle" in reason, reason
+            sensor.put(bearing(unix + 0.2, 1))
+            link.send(link.mav.local_position_ned_encode(20500, 0.0, 0.0, 0, 0, 0, 0))
+            assert wait_until(lambda: c["bearing.accepted"] == 1, 20), (dict(c), list(svc.core.rejections))
+            assert c["rejected.bearing"] == 1 and vs.bearing_refusal == ""
+    finally:
+        sensor.undeclare()
+        link.close()
+        pair.b.close()
+        pair.a.close()
