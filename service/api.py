@@ -334,15 +334,10 @@ class ServiceApi:
         """Answer a ``config`` or ``mission`` queryable request with a payload (JSON bytes):
         ``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``; every refusal is counted."""
         try:
-            if name in ("state", "health") and payload:
-                # reads: a payload makes a get a write, and these have nothing to write (whatever
-                # the payload is: JSON or not, small or large, the answer is this one)
-                why = read_only_refusal(f"service/{name}")
+            why = unread_refusal(name, len(payload))
+            if why is not None:
                 self.reject(name, why)
                 raise ConfigError(why)
-            if len(payload) > MAX_PAYLOAD:
-                self.reject(name, f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
-                raise ConfigError(f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
             try:
                 # no payload is a read: for service/mission, its status
                 request = _DECODE_REQUEST(payload.decode("utf-8")) if payload \
@@ -469,6 +464,20 @@ def read_only_refusal(what: str) -> str:
     is refused, whatever the payload: a payload makes a get a write, and a read has nothing
     to write."""
     return f"{what} is read-only: a get with a payload is a write; send it without one"
+
+
+def unread_refusal(name: str, size: int) -> str | None:
+    """Why a request of ``size`` payload bytes on queryable ``service/<name>`` is refused
+    before its payload is read, if it is: any payload on the reads ``state`` and ``health``
+    (a payload makes a get a write, and these have nothing to write: whatever the payload
+    is, JSON or not, small or large, the answer is this one), more than MAX_PAYLOAD bytes on
+    the others. The daemon refuses an oversized one at the door with it, so that a flood of
+    large requests is not copied and held for the worker."""
+    if name in ("state", "health") and size:
+        return read_only_refusal(f"service/{name}")
+    if size > MAX_PAYLOAD:
+        return f"request of {size} bytes exceeds {MAX_PAYLOAD}"
+    return None
 
 
 def health_now(health: dict[str, Any], problems: list[str], worker_alive: bool, uptime_s: float,

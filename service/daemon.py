@@ -55,10 +55,11 @@ from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import CLOSE_TIMEOUT, TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
 from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, TransportError
-from robustloc.service.api import health_now, is_urgent, read_only_refusal
+from robustloc.service.api import health_now, is_urgent, read_only_refusal, unread_refusal
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.heap import pin_mmap_threshold
+from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.service.journal import (
     Journal,
     JournalError,
@@ -869,6 +870,17 @@ class Service:
             pass
 
     def _on_query(self, name: str, query: zenoh.Query) -> None:
+        size = 0 if query.payload is None else len(query.payload)
+        if size > MAX_PAYLOAD:
+            # refused unread at the door: a flood of large requests is neither copied nor held
+            # for the worker (the lane would hold each until its turn); the reply is the one the
+            # worker gave it (an ordinary reply, {"ok": false, ...})
+            why = unread_refusal(name, size)
+            query.reply(keys.service_queryable(self.config.prefix, name),
+                        json.dumps({"ok": False, "error": why}).encode())
+            query.drop()
+            self._enqueue_nowait(("refused", name, why))   # counted by the worker, which owns the counters
+            return
         payload = query.payload.to_bytes() if query.payload is not None else b""
         # reads, answered here and now (whatever the worker's backlog); a payload is the worker's (a write)
         if name in ("state", "health", "config") and not payload:

@@ -22,6 +22,7 @@ from robustloc.bridges.messages import Bearing, Diagnostics
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import DIAGNOSTICS_INTERVAL
 from robustloc.service.daemon import Service
+from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 from test_operator_direct_link import station_beside_the_service
@@ -245,6 +246,47 @@ def test_odd_gets_and_misdirected_requests_get_an_error_and_change_nothing(tmp_p
             assert svc.core.mission == "idle" and svc.core.config == config
             assert svc.core.journal.appended == events
             assert svc.core.counters["rejected.mission"] == 3 and svc.core.counters["rejected.config"] == 2
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_an_oversized_request_is_refused_at_the_door_while_the_worker_is_busy(tmp_path):
+    """A request larger than MAX_PAYLOAD is refused unread by the queryable's callback (the
+    reply the worker would give, counted, nothing done): its payload is neither copied nor held for
+    the worker, so it is answered at once even while the worker is busy with a long step,
+    and a flood of them holds no memory for it."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    try:
+        with Service(config, session=pair.a) as svc:
+            wait_service_reachable(pair.b)
+            events = svc.core.journal.appended
+            busy, release = threading.Event(), threading.Event()
+            tick = svc.core.tick
+
+            def long_step(now):   # the worker inside a long update
+                busy.set()
+                release.wait(10)
+                tick(now)
+
+            svc.core.tick = long_step
+            assert busy.wait(5)
+            try:
+                for name in ("config", "mission", "health"):
+                    key = keys.service_queryable("robustloc", name)
+                    t0 = time.monotonic()
+                    replies = list(pair.b.get(key, payload=b"{" + b" " * (MAX_PAYLOAD + 1) + b"}", timeout=10.0))
+                    assert time.monotonic() - t0 < 1.5, name   # not left to the worker (nor its 5 s expiry)
+                    assert len(replies) == 1 and replies[0].ok is not None, (name, replies)   # as the worker's
+                    error = json.loads(replies[0].ok.payload.to_bytes())
+                    want = "read-only" if name == "health" else f"exceeds {MAX_PAYLOAD}"
+                    assert error["ok"] is False and want in error["error"] and "\n" not in error["error"], error
+            finally:
+                release.set()
+            assert wait_until(lambda: [svc.core.counters[f"rejected.{n}"] for n in ("config", "mission", "health")]
+                              == [1, 1, 1], 5), svc.core.counters
+            assert svc.core.mission == "idle" and svc.core.config == config and svc.core.journal.appended == events
     finally:
         pair.b.close()
         pair.a.close()
