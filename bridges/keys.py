@@ -7,7 +7,7 @@ Functions validate their arguments and raise :class:`InputError` on a bad prefix
 
 from __future__ import annotations
 
-from robustloc.errors import InputError
+from robustloc.errors import InputError, shown
 
 DEFAULT_PREFIX = "robustloc"
 
@@ -55,8 +55,7 @@ def parse_vehicle(text: str) -> int:
     if isinstance(text, str) and 1 <= len(text) <= 3 and text.isascii() and text.isdigit() \
             and str(int(text)) == text and 1 <= int(text) <= 255:
         return int(text)
-    shown = repr(text[:32]) + ("..." if len(text) > 32 else "") if isinstance(text, str) else repr(text)
-    raise InputError(f"{shown} is not a vehicle id (1..255 in decimal, no sign, space or leading zero)")
+    raise InputError(f"{shown(text, 34)} is not a vehicle id (1..255 in decimal, no sign, space or leading zero)")
 
 
 def vehicle_root(prefix: str, vehicle: int) -> str:

@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from robustloc.errors import WireError
+from robustloc.errors import WireError, shown
 
 SCHEMA_VERSION = 1
 
@@ -62,7 +62,7 @@ def _float(value: Any, kind: str, name: str) -> float:
         raise _fail(kind, name, f"must be a number, got {type(value).__name__}")
     out = float(value)
     if not math.isfinite(out):
-        raise _fail(kind, name, f"must be finite, got {value!r}")
+        raise _fail(kind, name, f"must be finite, got {shown(value)}")
     return out
 
 
@@ -70,7 +70,7 @@ def _int(value: Any, kind: str, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         if isinstance(value, float) and value.is_integer():
             return int(value)
-        raise _fail(kind, name, f"must be an integer, got {value!r}")
+        raise _fail(kind, name, f"must be an integer, got {shown(value)}")
     return int(value)
 
 
@@ -82,19 +82,19 @@ def _str(value: Any, kind: str, name: str) -> str:
 
 def _bool(value: Any, kind: str, name: str) -> bool:
     if not isinstance(value, bool):
-        raise _fail(kind, name, f"must be true or false, got {value!r}")
+        raise _fail(kind, name, f"must be true or false, got {shown(value)}")
     return value
 
 
 def _vector(value: Any, n: int, kind: str, name: str) -> tuple[float, ...]:
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != n:
-        raise _fail(kind, name, f"must be a list of {n} numbers, got {value!r}")
+        raise _fail(kind, name, f"must be a list of {n} numbers, got {shown(value)}")
     return tuple(_float(v, kind, f"{name}[{i}]") for i, v in enumerate(value))
 
 
 def _matrix2(value: Any, kind: str, name: str) -> tuple[tuple[float, float], tuple[float, float]]:
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
-        raise _fail(kind, name, f"must be a 2x2 list of numbers, got {value!r}")
+        raise _fail(kind, name, f"must be a 2x2 list of numbers, got {shown(value)}")
     rows = tuple(_vector(row, 2, kind, f"{name}[{i}]") for i, row in enumerate(value))
     return rows  # type: ignore[return-value]
 
@@ -128,10 +128,10 @@ def _loads(data: bytes | bytearray | memoryview | str, kind: str) -> dict[str, A
         raise MessageError(f"{kind}: payload must be a JSON object, got {type(obj).__name__}")
     got_type = obj.get("type")
     if got_type != kind:
-        raise MessageError(f"{kind}: payload has type {got_type!r}, expected {kind!r}")
+        raise MessageError(f"{kind}: payload has type {shown(got_type)}, expected {kind!r}")
     schema = obj.get("schema")
     if isinstance(schema, bool) or not isinstance(schema, int):
-        raise MessageError(f"{kind}: field 'schema' must be an integer version, got {schema!r}")
+        raise MessageError(f"{kind}: field 'schema' must be an integer version, got {shown(schema)}")
     if schema > SCHEMA_VERSION or schema < 1:
         raise MessageError(f"{kind}: schema version {schema} not supported (this build reads 1..{SCHEMA_VERSION})")
     return obj
@@ -193,7 +193,7 @@ class Bearing(_Message):
         # goes through the checks that convert or refuse it
         kind, setattr_ = self.TYPE, object.__setattr__
         if self.clock not in BEARING_CLOCKS:
-            raise _fail(kind, "clock", f"must be one of {BEARING_CLOCKS}, got {self.clock!r}")
+            raise _fail(kind, "clock", f"must be one of {BEARING_CLOCKS}, got {shown(self.clock)}")
         vehicle = self.vehicle
         if type(vehicle) is not int:
             setattr_(self, "vehicle", vehicle := _int(vehicle, kind, "vehicle"))
@@ -209,7 +209,7 @@ class Bearing(_Message):
             raise _fail(kind, "azimuth", f"must be within +-{MAX_AZIMUTH:g} rad, got {azimuth:g}")
         setattr_(self, "azimuth", wrap_angle(azimuth))
         if self.frame not in BEARING_FRAMES:
-            raise _fail(kind, "frame", f"must be one of {BEARING_FRAMES}, got {self.frame!r}")
+            raise _fail(kind, "frame", f"must be one of {BEARING_FRAMES}, got {shown(self.frame)}")
         sigma = self.sigma
         if type(sigma) is not float or sigma - sigma != 0.0:
             setattr_(self, "sigma", sigma := _float(sigma, kind, "sigma"))
@@ -297,7 +297,7 @@ class Estimate(_Message):
             try:
                 vid = int(key)
             except (TypeError, ValueError) as exc:
-                raise _fail(k, "poses", f"has a non-integer vehicle key {key!r}") from exc
+                raise _fail(k, "poses", f"has a non-integer vehicle key {shown(key)}") from exc
             x, y, theta = _vector(pose, 3, k, f"poses[{vid}]")
             poses[vid] = (x, y, wrap_angle(theta))
         object.__setattr__(self, "poses", poses)
@@ -380,7 +380,7 @@ class Plan(_Message):
         for name in ("candidates", "candidate_scores"):
             v = getattr(self, name)
             if isinstance(v, (str, bytes, Mapping)) or not hasattr(v, "__len__"):
-                raise _fail(k, name, f"must be a list of numbers, got {v!r}")
+                raise _fail(k, name, f"must be a list of numbers, got {shown(v)}")
         if len(self.candidates) != len(self.candidate_scores):
             raise _fail(k, "candidate_scores", f"has {len(self.candidate_scores)} values for "
                                                f"{len(self.candidates)} candidates")
@@ -501,5 +501,5 @@ def decode_message(data: bytes | bytearray | memoryview | str) -> Bearing | Esti
     except (UnicodeDecodeError, json.JSONDecodeError, AttributeError, RecursionError) as exc:
         raise MessageError(f"payload is not a JSON object: {exc}") from exc
     if kind not in MESSAGE_TYPES:
-        raise MessageError(f"unknown message type {kind!r}; expected one of {sorted(MESSAGE_TYPES)}")
+        raise MessageError(f"unknown message type {shown(kind)}; expected one of {sorted(MESSAGE_TYPES)}")
     return MESSAGE_TYPES[kind].from_bytes(text)

@@ -56,7 +56,7 @@ from functools import cached_property
 
 import numpy as np
 
-from robustloc.errors import InputError
+from robustloc.errors import InputError, shown
 from robustloc.graphs import planner as _planner
 from robustloc.graphs.criteria import NAMES, parse_criterion
 from robustloc.graphs.guard import NO_GUARD, UNGUARDED_FAMILIES, default_guard  # noqa: F401 (public here too)
@@ -184,7 +184,7 @@ def canonical_rule_name(name) -> str:
             pass
         else:
             return f"{fam}-{c.name}"
-    raise InputError(f"unknown rule {name!r}: use <family>-<criterion> (family one of "
+    raise InputError(f"unknown rule {shown(name)}: use <family>-<criterion> (family one of "
                      f"{', '.join(FAMILIES)}; criterion one of {', '.join(NAMES)}), "
                      f"{PAPER_RULE} (the paper's rule as published) or a baseline ({', '.join(BASELINES)})")
 

@@ -61,3 +61,24 @@ class StorageError(RobustlocError):
 
 class TransportError(RobustlocError):
     """A Zenoh session, socket or link could not be opened or used."""
+
+
+#: characters of a foreign value an error message shows; the rest is elided, its length said
+SHOWN_CHARS = 64
+#: characters of a refusal's reason kept (diagnostics, health, a request's error reply)
+REASON_CHARS = 400
+
+
+def shown(value: object, limit: int = SHOWN_CHARS) -> str:
+    """``repr(value)`` for an error message: one line (a string's newlines escaped) of at
+    most ``limit`` characters and a note of the whole length, so that a value of any
+    size a sender chose (a 60 KB criterion, a 4 000-digit vehicle) is named, not echoed."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def one_line(text: str, limit: int = REASON_CHARS) -> str:
+    """``text`` as one line of at most ``limit`` characters (newlines escaped, the rest
+    elided with its length): the form every refusal's reason is kept and sent in."""
+    text = text.replace("\r", "\\r").replace("\n", "\\n")
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"

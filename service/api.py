@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from robustloc.errors import ConfigError, RobustlocError, StorageError
+from robustloc.errors import ConfigError, RobustlocError, StorageError, one_line, shown
 from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.intake import MAX_PAYLOAD
@@ -222,8 +222,8 @@ class ServiceApi:
         if vehicle is not None:
             vs_one = self.vehicles.get(vehicle)
             if command != "resume" or vs_one is None:
-                why = (f"unknown vehicle {vehicle!r}" if vs_one is None and command == "resume"
-                       else f"a vehicle is named only with resume, not {command!r}")
+                why = (f"unknown vehicle {shown(vehicle)}" if vs_one is None and command == "resume"
+                       else f"a vehicle is named only with resume, not {shown(command)}")
                 self.reject("mission", why)
                 raise ConfigError(why)
         if command in (None, "", "status"):
@@ -261,8 +261,8 @@ class ServiceApi:
             if self.mission not in (Mission.STOPPED, Mission.COMPLETED):
                 self._set_mission(Mission.STOPPED, "request")
         else:
-            self.reject("mission", f"unknown mission command {command!r}")
-            raise ConfigError(f"unknown mission command {command!r}: use start, pause, resume, stop or status")
+            self.reject("mission", f"unknown mission command {shown(command)}")
+            raise ConfigError(f"unknown mission command {shown(command)}: use start, pause, resume, stop or status")
         status = self.mission_status()
         if command in ALREADY.get(was, ()) and not changed:
             status["note"] = f"already {was}"
@@ -365,7 +365,7 @@ class ServiceApi:
         except StorageError:
             raise   # not a refused request: the service cannot go on (fail-stop)
         except RobustlocError as exc:
-            return {"ok": False, "error": str(exc)}
+            return {"ok": False, "error": one_line(str(exc))}
 
     def mission_status(self) -> dict[str, Any]:
         return {"state": self.mission, "reason": self.mission_reason,
@@ -529,7 +529,7 @@ def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     if len(obj) != len(pairs):
         seen: set[str] = set()
         dup = next(k for k, _ in pairs if k in seen or seen.add(k))
-        raise ValueError(f"key {dup!r} appears more than once")
+        raise ValueError(f"key {shown(dup)} appears more than once")
     return obj
 
 

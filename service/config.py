@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from robustloc.bridges import keys
-from robustloc.errors import ConfigError, InputError
+from robustloc.errors import ConfigError, InputError, shown
 from robustloc.graphs.mission import MissionModel
 from robustloc.graphs.planner import REFINE_SCORED
 from robustloc.graphs.records import BEARING_STD_MAX, EstimatorConfig
@@ -177,7 +177,8 @@ class ServiceConfig:
         allowed = RUNTIME_KEYS if runtime_only else setting_names()
         bad = sorted(set(changes) - set(allowed))
         if bad:
-            raise ConfigError(f"cannot change {', '.join(bad)} at run time (allowed: {', '.join(allowed)})")
+            named = ", ".join(shown(k, 32) for k in bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+            raise ConfigError(f"cannot change {named} at run time (allowed: {', '.join(allowed)})")
         coerced = {k: _coerce(k, v) for k, v in changes.items()}
         if coerced.get("scenario", self.scenario) != self.scenario:
             coerced["mission_model"] = None   # another scenario: read when asked
@@ -208,23 +209,23 @@ def _coerce(name: str, value: Any) -> Any:
     default = getattr(ServiceConfig, name, None) if name not in NOT_SETTINGS else ()
     if isinstance(default, bool):
         if not isinstance(value, bool):
-            raise ConfigError(f"{name} must be true or false, got {value!r}")
+            raise ConfigError(f"{name} must be true or false, got {shown(value)}")
         return value
     if isinstance(default, int):
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{name} must be an integer, got {value!r}")
+            raise ConfigError(f"{name} must be an integer, got {shown(value)}")
         return value
     if isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{name} must be a number, got {value!r}")
-        return float(value)
+            raise ConfigError(f"{name} must be a number, got {shown(value)}")
+        return float(value) + 0.0   # -0.0 is 0.0 (shown and journaled as such)
     if isinstance(default, str):
         if not isinstance(value, str):
-            raise ConfigError(f"{name} must be a string, got {value!r}")
+            raise ConfigError(f"{name} must be a string, got {shown(value)}")
         return value
     if isinstance(default, tuple):
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{name} must be a list, got {value!r}")
+            raise ConfigError(f"{name} must be a list, got {shown(value)}")
         return tuple(value)
     return value
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from robustloc.bridges.messages import Diagnostics, Estimate, MessageError, Plan, Rejection
 from robustloc.bridges.signing import PayloadKeys
-from robustloc.errors import InputError, RobustlocError
+from robustloc.errors import InputError, RobustlocError, one_line
 from robustloc.graphs.estimator import EstimateSnapshot, gate_restarts_counted, make_estimator
 from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule, planner_error_decision
 from robustloc.scenario_files import arrival_tolerance
@@ -167,6 +167,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         on diagnostics, at once if ``key`` had no message for ``diagnostics_interval`` s,
         else coalesced into the next (:meth:`publish_suppressed`)."""
         self.counters[f"rejected.{key}"] += 1
+        reason = one_line(reason)   # what a sender chose is named, not echoed: 50 of these go in each message
         self.rejections.append(Rejection(key=key, reason=reason, time=time.time()))
         log.info("rejected %s: %s", key, reason)
         if not publish:

@@ -24,6 +24,7 @@ import dataclasses
 import math
 
 from robustloc.bridges.messages import Bearing, MessageError
+from robustloc.errors import one_line
 from robustloc.graphs.criteria import covariance_criteria
 from robustloc.graphs.models import uniform_std
 from robustloc.graphs.records import BEARING_STD_MAX
@@ -111,7 +112,7 @@ class BearingIntake:
         vs = self.vehicles.get(vehicle) if vehicle is not None else None
         if vs is not None:
             vs.bearings_refused += 1
-            vs.bearing_refusal = reason
+            vs.bearing_refusal = one_line(reason)   # as diagnostics keeps it (ServiceCore.reject)
 
     def _check_unix_bearing(self, vs: VehicleState, b: Bearing, now: float) -> None:
         """A Unix-stamped bearing on the vehicle's boot clock, through its SYSTEM_TIME; it

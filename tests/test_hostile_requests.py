@@ -1,0 +1,267 @@
+"""Hostile requests through real Zenoh, as a client written from docs/api.md alone would
+send them by mistake or on purpose: deep nesting, huge numbers, NaN/Infinity, duplicate
+keys, wrong types, very long strings and names, thousands of keys, unicode, binary
+payloads and attachments, selectors with odd parameters, and floods of gets.
+
+The standard (docs/reliability.md#bad-input): each is answered by one reply, a refusal
+``{"ok": false, "error": ...}`` whose error is one short line (a value the sender chose is
+named, not echoed), counted once under its key's ``rejected.<key>``, with no change of
+config, mission or journal; and what diagnostics carries stays small however long the
+refused values were. tests/test_fuzz_service.py covers the shapes of each key's input on
+the core; this file covers what only the real thing shows (replies, selectors,
+attachments, concurrency) and the size of what is echoed.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from conftest import open_zenoh_pair, wait_service_reachable, wait_until
+from robustloc.bridges import keys
+from robustloc.errors import REASON_CHARS
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import MAX_REQUESTS, URGENT_RESERVE, Service
+from robustloc.service.intake import MAX_PAYLOAD
+
+#: an error reply's text at most: a kept reason and the elision's note of its length
+MAX_ERROR = REASON_CHARS + 40
+COMMANDS = ("", "status", "start", "resume", "pause", "stop")
+#: a value that is no runtime config value of any key (a criterion's name included)
+foreign_text = st.text(st.characters(codec="utf-8"), max_size=40).filter(lambda s: "-" not in s)
+long_text = st.builds(lambda c, n: c * n, st.characters(codec="utf-8", exclude_characters="-"),
+                      st.integers(2_000, 20_000))
+
+
+def nest(depth: int, inner: str = "1") -> str:
+    return "[" * depth + inner + "]" * depth
+
+
+#: (queryable, payload) pairs every one of which must be refused
+hostile = st.one_of(
+    # deep nesting under a valid key: past the decoder's stack, or within it but a wrong type
+    st.tuples(st.sampled_from(("config", "mission")), st.integers(1, 30_000).map(
+        lambda d: ('{"candidates": %s}' % nest(d)).encode())),
+    # huge numbers: beyond float (read as inf), beyond int's text limit, a float where an int goes
+    st.tuples(st.just("config"), st.sampled_from(
+        [(k, t) for k in ("candidates", "step", "max_steps", "covariance_budget", "plan_candidates")
+         for t in ("1e400", "-1e400", "9" * 5000, "-" + "9" * 4400)]
+        + [(k, t) for k in ("candidates", "max_steps", "plan_candidates") for t in ("1e308", "1.5", "4.9e-324")]
+        + [("step", "4.9e-324"), ("step", "1e308"), ("covariance_budget", "-4.9e-324")]).map(
+        lambda kv: ('{"%s": %s}' % kv).encode())),
+    # NaN / Infinity tokens anywhere
+    st.tuples(st.sampled_from(("config", "mission")), st.tuples(
+        st.sampled_from(("candidates", "step", "command", "vehicle")),
+        st.sampled_from(("NaN", "Infinity", "-Infinity", "[NaN]", '{"a": Infinity}'))).map(
+        lambda kv: ('{"%s": %s}' % kv).encode())),
+    # a name given twice, each value valid on its own
+    st.tuples(st.just("config"), st.just(b'{"candidates": 90, "candidates": 90}')),
+    st.tuples(st.just("mission"), st.just(b'{"command": "status", "command": "stop"}')),
+    # wrong types of valid keys
+    st.tuples(st.just("config"), st.tuples(
+        st.sampled_from(("criterion", "candidates", "step", "refine", "guard", "max_steps")),
+        st.one_of(st.none(), st.lists(st.integers(), max_size=3), st.dictionaries(st.text(max_size=3), st.integers(),
+                                                                                 max_size=2))).map(
+        lambda kv: json.dumps({kv[0]: kv[1]}).encode())),
+    st.tuples(st.just("mission"), st.one_of(st.integers(), st.booleans(), st.none(), st.lists(st.text(max_size=4),
+                                                                                              max_size=2)).map(
+        lambda v: json.dumps({"command": v}).encode())),
+    # very long strings as a value, as a command, as a name
+    st.tuples(st.just("config"), long_text.map(lambda s: json.dumps({"criterion": s}).encode())),
+    st.tuples(st.just("mission"), long_text.map(lambda s: json.dumps({"command": s}).encode())),
+    st.tuples(st.sampled_from(("config", "mission")), long_text.map(lambda s: json.dumps({s: 1}).encode())),
+    st.tuples(st.just("mission"), st.integers(10**60, 10**4000).map(
+        lambda n: ('{"command": "resume", "vehicle": %d}' % n).encode())),
+    # unicode: text that names nothing, escapes of lone surrogates and NUL, as value and as name
+    st.tuples(st.just("config"), foreign_text.map(lambda s: json.dumps({"criterion": s}).encode())),
+    st.tuples(st.just("mission"), foreign_text.filter(lambda s: s not in COMMANDS).map(
+        lambda s: json.dumps({"command": s}, ensure_ascii=False).encode())),
+    st.tuples(st.sampled_from(("config", "mission")), st.sampled_from(
+        (b'{"criterion": "\\ud800"}', b'{"command": "stop\\u0000"}', b'{"\\udfff": 1}', '{"é": 1}'.encode(),
+         '{"command": "\u202estop"}'.encode()))),
+    # thousands of keys (under 64 KiB)
+    st.tuples(st.sampled_from(("config", "mission")), st.integers(1_000, 5_000).map(
+        lambda n: json.dumps({f"k{i}": 0 for i in range(n)}).encode())),
+    # not JSON at all: bytes, a BOM, two documents, blank
+    st.tuples(st.sampled_from(("config", "mission")), st.binary(min_size=1, max_size=300).filter(
+        lambda b: b.strip() not in (b"", b"{}") and not b.strip().startswith(b"{"))),
+    st.tuples(st.sampled_from(("config", "mission")), st.sampled_from(
+        (b"\xef\xbb\xbf{}", b'{"command": "stop"} {"command": "stop"}', b" ", b"\n", b"\x00", b"null", b"[]"))),
+    # a payload on a read: whatever it is, refused
+    st.tuples(st.sampled_from(("state", "health")), st.binary(min_size=1, max_size=200)),
+    # larger than 64 KiB: refused unread
+    st.tuples(st.sampled_from(("config", "mission", "health")), st.integers(MAX_PAYLOAD - 10, 2 * MAX_PAYLOAD).map(
+        lambda n: b'{"command": "stop", "pad": "' + b"x" * n + b'"}')),
+)
+
+#: a get's selector parameters a queryable does not read: refused as a get (Zenoh's own, ``_``-prefixed, aside)
+odd_parameters = st.one_of(
+    st.sampled_from(("command=stop", "=1", "Vehicle=1", "x=" + "y" * 3000, "\u00e9=1", "candidates=90;_x=1")),
+    st.text(st.characters(codec="ascii", categories=("Ll", "Nd")), min_size=1, max_size=12).map(lambda k: f"{k}=1"),
+)
+
+
+def _reply(session: zenoh.Session, key: str, payload: bytes | None = None, attachment: bytes | None = None):
+    """The one reply of a get: (ok, JSON body); AssertionError unless there is exactly one."""
+    got = list(session.get(key, payload=payload, attachment=attachment, timeout=10.0))
+    assert len(got) == 1, (key, len(got))
+    r = got[0]
+    return r.ok is not None, json.loads((r.ok or r.err).payload.to_bytes())
+
+
+def _refusal(body: dict) -> str:
+    assert set(body) == {"ok", "error"} and body["ok"] is False, body
+    error = body["error"]
+    assert isinstance(error, str) and error and "\n" not in error and "\r" not in error, error
+    assert len(error) <= MAX_ERROR, (len(error), error[:200])
+    return error
+
+
+def _settings(n: int):
+    return settings(max_examples=n, deadline=None, derandomize=True, database=None,
+                    suppress_health_check=list(HealthCheck))
+
+
+def test_hostile_requests_are_one_short_counted_refusal_each_and_change_nothing(tmp_path, nightly):
+    """Every generated hostile request to config, mission, state or health (with a random
+    binary attachment, which the service does not read): one reply, a one-line refusal of at
+    most MAX_ERROR characters, one count under rejected.<queryable>, nothing changed or
+    journaled; odd selector parameters likewise, counted as rejected.get. After them a
+    valid change and a valid command are taken, and diagnostics stays small."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    try:
+        with Service(config, session=pair.a) as svc:
+            wait_service_reachable(pair.b, names=("state", "config", "health", "mission"))
+            core = svc.core
+            events = core.journal.appended
+
+            @_settings(1000 if nightly else 150)
+            @given(hostile, st.one_of(st.none(), st.binary(max_size=64)))
+            def run(request, attachment):
+                name, payload = request
+                n = core.counters[f"rejected.{name}"]
+                _ok, body = _reply(pair.b, keys.service_queryable("robustloc", name), payload, attachment)
+                _refusal(body)
+                # the worker counts before it answers; a refusal at the door is counted by it just after
+                assert wait_until(lambda: core.counters[f"rejected.{name}"] == n + 1, 5), (name, payload[:80])
+                assert core.config == config and core.mission == "idle" and core.journal.appended == events
+
+            run()
+
+            @_settings(200 if nightly else 40)
+            @given(st.sampled_from(("service/config", "service/mission", "service/state", "service/health",
+                                    "estimate", "plan", "diagnostics")), odd_parameters)
+            def selectors(key, parameters):
+                n = core.counters["rejected.get"]
+                ok, body = _reply(pair.b, f"robustloc/{key}?{parameters}")
+                assert not ok and "selector parameter" in _refusal(body), (key, parameters, body)
+                assert wait_until(lambda: core.counters["rejected.get"] == n + 1, 5), (key, parameters)
+                assert core.config == config and core.mission == "idle" and core.journal.appended == events
+
+            selectors()
+            # diagnostics: its 50 newest reasons, each kept short, however long the refused values were
+            diagnostics = list(pair.b.get(keys.diagnostics("robustloc"), timeout=5.0))
+            assert diagnostics and len(diagnostics[0].ok.payload.to_bytes()) < 50 * (MAX_ERROR + 100) + 8192
+            health = _reply(pair.b, keys.service_queryable("robustloc", "health"))[1]
+            assert health["worker_alive"] is True and health["mission"] == "idle"
+            # still takes a valid change and a valid command
+            ok, body = _reply(pair.b, keys.service_queryable("robustloc", "config"), b'{"candidates": 45}')
+            assert ok and body["ok"] is True and core.config.candidates == 45
+            ok, body = _reply(pair.b, keys.service_queryable("robustloc", "mission"), b'{"command": "start"}')
+            assert ok and body["mission"]["state"] == "running"
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_refused_bearings_long_value_is_named_short_on_diagnostics_and_health(tmp_path):
+    """A bearing refused for a field of 30 000 characters is refused with a reason of at most
+    REASON_CHARS characters, on diagnostics and as health's last refusal of the vehicle."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    pub = pair.b.declare_publisher(keys.bearing("robustloc", 1))
+    try:
+        with Service(config, session=pair.a) as svc:
+            wait_service_reachable(pair.b, names=("health",))
+            assert wait_until(lambda: pub.matching_status.matching, 5)
+            body = {"type": "bearing", "schema": 1, "vehicle": 1, "time": 1.0, "azimuth": 0.3, "sigma": 0.1,
+                    "frame": "w" * 30_000}
+            pub.put(json.dumps(body).encode())
+            assert wait_until(lambda: svc.core.counters["rejected.bearing"] == 1, 5)
+            reason = svc.core.rejections[-1].reason
+            assert "frame" in reason and "30002 characters" in reason and len(reason) <= MAX_ERROR, reason[:200]
+            health = _reply(pair.b, keys.service_queryable("robustloc", "health"))[1]
+            assert health["bearings_refused"]["1"] == {"since_accepted": 1, "last": reason}
+            assert svc.core.journal.appended == 0 or not svc.core.est.bearings
+    finally:
+        pub.undeclare()
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_flood_of_concurrent_gets_gets_one_reply_each_and_every_refusal_is_counted(tmp_path):
+    """600 gets at once (refused changes, mission status reads, oversized writes, a payload on
+    health) while the worker is busy: each gets exactly one reply, the worker's, or at once
+    its lane's "ask again" once MAX_REQUESTS - URGENT_RESERVE wait; the refusals counted are
+    exactly those replied; a pause sent into the flood is taken (the lane keeps room for it);
+    nothing else changes."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    try:
+        with Service(config, session=pair.a) as svc:
+            wait_service_reachable(pair.b, names=("state", "config", "health", "mission"))
+            core = svc.core
+            assert _reply(pair.b, keys.service_queryable("robustloc", "mission"), b'{"command": "start"}')[1]["ok"]
+            events = core.journal.appended
+            c0 = dict(core.counters)
+            busy, release = threading.Event(), threading.Event()
+            tick = core.tick
+
+            def long_step(now):   # the worker inside a long update while the flood arrives
+                busy.set()
+                release.wait(10)
+                tick(now)
+
+            core.tick = long_step
+            assert busy.wait(5)
+            kinds = [("config", b'{"candidates": -1}'), ("mission", b""), ("mission", b'{"command": "bogus"}'),
+                     ("config", b'{"x": "' + b"y" * MAX_PAYLOAD + b'"}'), ("health", b"{}")]
+            handlers = []
+            try:
+                for i in range(600):
+                    name, payload = kinds[i % len(kinds)]
+                    handlers.append((name, pair.b.get(keys.service_queryable("robustloc", name),
+                                                      payload=payload or None, timeout=10.0)))
+                pause = pair.b.get(keys.service_queryable("robustloc", "mission"), payload=b'{"command": "pause"}',
+                                   timeout=10.0)
+                # the lane fills while the worker is held: the rest are answered at once with "ask again"
+                assert wait_until(lambda: len(svc._requests) >= MAX_REQUESTS - URGENT_RESERVE, 5)
+            finally:
+                release.set()
+            replies = [(name, list(h)) for name, h in handlers]
+            assert all(len(r) == 1 for _n, r in replies), [len(r) for _n, r in replies]
+            refused = {"config": 0, "mission": 0, "health": 0}
+            again = 0
+            for name, (r,) in replies:
+                body = json.loads((r.ok or r.err).payload.to_bytes())
+                if body.get("ok") is True:
+                    assert name == "mission" and body["mission"]["state"] == "running", body
+                    continue
+                error = _refusal(body)
+                refused[name] += 1
+                again += "ask again" in error
+            assert again > 0   # the lane was full: some were refused at once, not queued without bound
+            (p,) = list(pause)
+            assert json.loads(p.ok.payload.to_bytes())["mission"]["state"] == "paused"
+            assert wait_until(lambda: all(core.counters[f"rejected.{n}"] - c0.get(f"rejected.{n}", 0) == k
+                                          for n, k in refused.items()), 5), (refused, dict(core.counters))
+            assert core.config == config and core.mission == "paused"
+            assert core.journal.appended == events + 1   # the pause, and nothing else
+    finally:
+        pair.b.close()
+        pair.a.close()
