@@ -54,7 +54,7 @@ from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import CLOSE_TIMEOUT, TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
-from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, TransportError
+from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, TransportError, shown
 from robustloc.service.api import health_now, is_urgent, read_only_refusal, unread_refusal
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
@@ -354,6 +354,9 @@ class Service:
             self._refresh_snapshots()
             for name in keys.SERVICE_QUERYABLES:
                 self._declare_queryable(keys.service_queryable(p, name), lambda q, name=name: self._on_query(name, q))
+            # a put (or delete) on a queryable's key does nothing: refused and counted, so a client
+            # that puts its request instead of a get with a payload sees why nothing happened
+            self._subs.append(self.session.declare_subscriber(f"{p}/service/**", self._on_put_to_queryable))
             self._watch_other_services()
             self._token = self.session.liveliness().declare_token(keys.liveliness_service(p))
             self._instance_token = self.session.liveliness().declare_token(
@@ -687,18 +690,16 @@ class Service:
         replies the one error and counts it (``rejected.get``), the others stay silent, so
         one get is one refusal however many queryables its wildcard covers."""
         payload = query.payload
-        if payload is None or not payload.to_bytes():
+        if payload is None or not len(payload):   # (its length: a large payload is not copied to tell)
             return False
         asked = query.key_expr
         if str(asked) == key:
             return False
         first = next((k for k in self._query_keys if k.intersects(asked)), None)
         if first is not None and str(first) == key:
-            shown = str(asked)
-            shown = shown if len(shown) <= 64 else shown[:64] + "..."
             why = str(InputError(f"a get with a payload is a write and needs one queryable's exact key "
                                  f"(such as {keys.service_queryable(self.config.prefix, 'mission')}), "
-                                 f"not {shown!r}: nothing done"))
+                                 f"not {shown(str(asked))}: nothing done"))
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
             self._enqueue_nowait(("refused", "get", why))   # counted by the worker, which owns the counters
         query.drop()
@@ -717,7 +718,7 @@ class Service:
         other, or a vehicle the service does not have, is an error reply counted
         ``rejected.get``); no reply before the first sample. These are reads: a get with a
         payload (a write) is an error reply, counted ``rejected.<topic>``."""
-        if query.payload is not None and query.payload.to_bytes():
+        if query.payload is not None and len(query.payload):
             why = read_only_refusal(topic)
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
             self._enqueue_nowait(("refused", topic, why))   # counted by the worker, which owns the counters
@@ -868,6 +869,14 @@ class Service:
                                                          f"{str(exc)[:120]}"))
         except zenoh.ZError:
             pass
+
+    def _on_put_to_queryable(self, sample: zenoh.Sample) -> None:
+        """A sample put on ``<prefix>/service/**``, where only queryables are: nothing is done
+        with it (its payload is not read); one counted refusal, ``rejected.put``."""
+        what = "delete" if sample.kind == zenoh.SampleKind.DELETE else "put"
+        why = str(InputError(f"a {what} on {shown(str(sample.key_expr))} does nothing: the service's requests are "
+                             "gets (a get with a payload is a write): nothing done"))
+        self._enqueue_nowait(("refused", "put", why))   # counted by the worker, which owns the counters
 
     def _on_query(self, name: str, query: zenoh.Query) -> None:
         size = 0 if query.payload is None else len(query.payload)

@@ -265,3 +265,34 @@ def test_a_flood_of_concurrent_gets_gets_one_reply_each_and_every_refusal_is_cou
     finally:
         pair.b.close()
         pair.a.close()
+
+
+def test_a_put_on_a_queryables_key_does_nothing_and_is_a_counted_refusal(tmp_path):
+    """A client that puts its request (``session.put("robustloc/service/mission", ...)``)
+    instead of getting with a payload: nothing is done (the mission stays, nothing is
+    journaled), and each put or delete is one refusal, ``rejected.put``, naming the key, so
+    the mistake shows on diagnostics instead of passing in silence."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    try:
+        with Service(config, session=pair.a) as svc:
+            wait_service_reachable(pair.b, names=("mission",))
+            core = svc.core
+            assert _reply(pair.b, keys.service_queryable("robustloc", "mission"), b'{"command": "start"}')[1]["ok"]
+            events = core.journal.appended
+            pub = pair.b.declare_publisher(keys.service_queryable("robustloc", "mission"))
+            assert wait_until(lambda: pub.matching_status.matching, 5)
+            pub.put(b'{"command": "stop"}')
+            pair.b.put(keys.service_queryable("robustloc", "config"), b'{"candidates": 90}')
+            pair.b.put("robustloc/service/mission/x" + "y" * 5000, b"")
+            pair.b.delete(keys.service_queryable("robustloc", "state"))
+            assert wait_until(lambda: core.counters["rejected.put"] == 4, 5), dict(core.counters)
+            reasons = [r.reason for r in core.rejections if r.key == "put"]
+            assert any("a put on 'robustloc/service/mission' does nothing" in r for r in reasons), reasons
+            assert any("a delete on 'robustloc/service/state'" in r for r in reasons), reasons
+            assert all(len(r) <= MAX_ERROR and "\n" not in r for r in reasons)
+            assert core.mission == "running" and core.config == config and core.journal.appended == events
+            pub.undeclare()
+    finally:
+        pair.b.close()
+        pair.a.close()
