@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import threading
 
+import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -294,5 +295,53 @@ def test_a_put_on_a_queryables_key_does_nothing_and_is_a_counted_refusal(tmp_pat
             assert core.mission == "running" and core.config == config and core.journal.appended == events
             pub.undeclare()
     finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+
+@pytest.mark.xfail(strict=True, reason="the bearing subscriber's FifoChannel holds BEARING_CHANNEL samples of any "
+                                       "size while the pump waits for the worker's full queue: bounded in samples, "
+                                       "not in bytes (service/daemon.py, reported for the Service restructuring)")
+def test_oversized_bearings_while_the_worker_is_busy_hold_bounded_memory(tmp_path):
+    """600 bearings of 1 MB each, refused for their size, published while the worker is held
+    in a long step: the service holds no more than a bound of their bytes (each is refused
+    unread), not every one of them until the worker is back."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    pub = pair.b.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        with Service(config, session=pair.a) as svc:
+            wait_service_reachable(pair.b)
+            assert wait_until(lambda: pub.matching_status.matching, 5)
+            busy, release = threading.Event(), threading.Event()
+            tick = svc.core.tick
+
+            def long_step(now):
+                busy.set()
+                release.wait(30)
+                tick(now)
+
+            svc.core.tick = long_step
+            assert busy.wait(5)
+            body = b"x" * (1 << 20)
+            before = _rss_mb()
+            try:
+                for _ in range(600):
+                    pub.put(body)
+                # every sample has reached the service's session: a get sent after them on the same
+                # link is taken by its receiving thread after them
+                assert list(pair.b.get(keys.service_queryable("robustloc", "health"), timeout=10.0))
+                held = _rss_mb() - before
+            finally:
+                release.set()
+            assert wait_until(lambda: svc.core.counters["rejected.bearing"] == 600, 30)
+            assert held < 200, f"{held:.0f} MB held for 600 MB of refused bearings"
+    finally:
+        pub.undeclare()
         pair.b.close()
         pair.a.close()
