@@ -8,7 +8,8 @@ ranges and choices their constructors check (:data:`FIELD_RULES`, from the same
 constants). The truth record and the service's replies are plain JSON objects; their
 schemas live beside the code that writes them (:data:`robustloc.sim.rover.TRUTH_SCHEMA`, imported
 when needed so that the message schemas load without the simulator,
-:data:`robustloc.service.api.REPLY_SCHEMAS`).
+:data:`robustloc.service.api.REPLY_SCHEMAS`, and the requests a client sends,
+:data:`robustloc.service.api.REQUEST_SCHEMAS`).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 
 from robustloc.bridges import messages as m
 from robustloc.errors import ConfigError
-from robustloc.service.api import REPLY_SCHEMAS
+from robustloc.service.api import REPLY_SCHEMAS, REQUEST_SCHEMAS
 
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
@@ -102,7 +103,8 @@ def message_schema(cls: type) -> dict[str, Any]:
 
 
 def all_schemas() -> dict[str, dict[str, Any]]:
-    """File name -> schema, for every JSON payload (message types, truth, service replies)."""
+    """File name -> schema, for every JSON payload (message types, truth, service requests
+    and replies)."""
     try:
         from robustloc.sim.rover import TRUTH_SCHEMA
     except ModuleNotFoundError as exc:   # the simulator's camera: the demo extra
@@ -110,7 +112,8 @@ def all_schemas() -> dict[str, dict[str, Any]]:
                           "pip install 'robustloc[demo]'") from exc
 
     out = {f"{name}.schema.json": message_schema(cls) for name, cls in m.MESSAGE_TYPES.items()}
-    plain = {"truth": TRUTH_SCHEMA, **{f"service-{n}": s for n, s in REPLY_SCHEMAS.items()}}
+    plain = {"truth": TRUTH_SCHEMA, **{f"service-{n}": s for n, s in REPLY_SCHEMAS.items()},
+             **{f"service-{n}": s for n, s in REQUEST_SCHEMAS.items()}}
     for name, schema in plain.items():
         out[f"{name}.schema.json"] = {"$schema": DIALECT, "$id": f"robustloc/{name}.schema.json", **schema}
     return out

@@ -122,6 +122,28 @@ REPLY_SCHEMAS = {
     },
 }
 
+#: JSON Schemas of the requests a client sends: the payload of a get on ``service/config``
+#: (a change) and on ``service/mission`` (a command). Types and names only: the ranges are
+#: the service's to check, and it answers a value out of them with its refusal.
+REQUEST_SCHEMAS = {
+    "config-request": {
+        "title": "ServiceConfigChange",
+        "description": "A run-time config change, the payload of a get on service/config: one or more run-time "
+                       "keys, each name once; integers without a fraction (90, not 90.0); the ranges are checked "
+                       "by the service (docs/configuration.md).",
+        "type": "object", "minProperties": 1, "additionalProperties": False, "properties": _RUNTIME_PROPERTIES,
+    },
+    "mission-request": {
+        "title": "ServiceMissionCommand",
+        "description": "A mission command, the payload of a get on service/mission (without a payload: the "
+                       "status); vehicle only with resume, to hand that vehicle back.",
+        "type": "object", "required": ["command"], "additionalProperties": False,
+        "properties": {"command": {"enum": ["start", "pause", "resume", "stop", "status"]},
+                       "vehicle": {"type": ["integer", "null"], "minimum": 1, "maximum": 255}},
+        "if": {"required": ["vehicle"], "properties": {"vehicle": {"type": "integer"}}},
+        "then": {"properties": {"command": {"const": "resume"}}},
+    },
+}
 
 #: the run-time keys that end a mission when met (refused once it is completed)
 BUDGET_KEYS = ("max_steps", "covariance_budget")

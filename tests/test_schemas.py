@@ -70,6 +70,41 @@ def test_schemas_refuse_what_the_decoders_refuse():
     assert not v["estimate"].is_valid({**est, "poses": {"one": [0, 0, 0]}})
 
 
+def test_request_schemas_refuse_the_requests_the_service_refuses_for_their_shape(tmp_path):
+    """What the request schemas refuse (a name not run-time, a wrong type, no key, a command
+    not known, a vehicle beside another command than resume) the service refuses too; what
+    they accept of these shapes it takes."""
+    from robustloc.service.core import ServiceCore
+    from robustloc.service.config import ServiceConfig
+    from robustloc.service.journal import Journal
+    from test_fuzz_service import FakeOutputs
+
+    v = validators()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    with Journal(config.journal) as journal:
+        core = ServiceCore(config, journal, FakeOutputs())
+        for name, schema, body in (
+                ("config", "service-config-request", {}), ("config", "service-config-request", {"lag": 3}),
+                ("config", "service-config-request", {"candidates": "90"}),
+                ("config", "service-config-request", {"refine": 1}),
+                ("config", "service-config-request", {"criterion": None}),
+                ("mission", "service-mission-request", {}),
+                ("mission", "service-mission-request", {"command": "fly"}),
+                ("mission", "service-mission-request", {"command": "stop", "vehicle": 1}),
+                ("mission", "service-mission-request", {"command": "resume", "vehicle": True}),
+                ("mission", "service-mission-request", {"command": "status", "force": True})):
+            assert not v[schema].is_valid(body), body
+            assert core.request(name, json.dumps(body).encode())["ok"] is False, body
+        for name, schema, body in (
+                ("config", "service-config-request", {"candidates": 90, "criterion": "lookahead-d"}),
+                ("config", "service-config-request", {"step": 1}),
+                ("mission", "service-mission-request", {"command": "start"}),
+                ("mission", "service-mission-request", {"command": "resume", "vehicle": 1}),
+                ("mission", "service-mission-request", {"command": "stop", "vehicle": None})):
+            assert v[schema].is_valid(body), body
+            assert core.request(name, json.dumps(body).encode())["ok"] is True, body
+
+
 def test_every_payload_of_a_mission_validates(tmp_path):
     v = validators()
     m = Mission(tmp_path, steps=4)
@@ -86,6 +121,8 @@ def test_every_payload_of_a_mission_validates(tmp_path):
             assert wait_until(lambda: any(k == keys.diagnostics("robustloc") for k, _ in seen), 10)
             replies = [(str(r.ok.key_expr), r.ok.payload.to_bytes()) for r in client.get("robustloc/**", timeout=5)
                        if r.ok]
+            requests = [("service-config-request", b'{"candidates": 90}'),
+                        ("service-mission-request", b'{"command": "status"}')]
             for key, payload in ((keys.service_queryable("robustloc", "config"), b'{"candidates": 90}'),
                                  (keys.service_queryable("robustloc", "config"), b'{"candidates": -1}'),
                                  (keys.service_queryable("robustloc", "mission"), b'{"command": "status"}'),
@@ -100,6 +137,9 @@ def test_every_payload_of_a_mission_validates(tmp_path):
                  keys.bearing("robustloc", 1): "bearing",
                  **{keys.service_queryable("robustloc", n): f"service-{n}" for n in keys.SERVICE_QUERYABLES}}
     checked: dict[str, int] = {}
+    for name, payload in requests:   # what the client sent, which the service took
+        assert not list(v[name].iter_errors(json.loads(payload))), (name, payload)
+        checked[name] = checked.get(name, 0) + 1
     for key, payload in seen + replies:
         if key not in schema_of or payload == b"not json":
             continue   # raw MAVLink frames, the refused bearing
