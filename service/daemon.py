@@ -92,6 +92,9 @@ SIGNING_WINDOW = 10.0
 SIGNING_UNANSWERED = 2
 #: bearings Zenoh's channel holds for the pump thread (see Service._pump_bearings)
 BEARING_CHANNEL = 4096
+#: bearing publishers (Zenoh source ids) whose vehicle the sample-miss listener can name: the
+#: latest heard; a miss of one forgotten is counted without its vehicle ("a sensor")
+BEARING_SOURCES = 4096
 ENQUEUE_POLL = 0.1       # s between a waiting callback's checks that the worker still drains (else it drops)
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 #: the selector parameters each queryable (by the last part of its key) reads; any other
@@ -288,7 +291,8 @@ class Service:
         self.drain_batch = DRAIN_BATCH
         #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
         self.listeners: list[Any] = []
-        self._bearing_sources: dict[str, int] = {}   # a bearing publisher's id -> its vehicle
+        # a bearing publisher's id -> its vehicle, the BEARING_SOURCES latest (any peer can make new ids)
+        self._bearing_sources: collections.OrderedDict[str, int] = collections.OrderedDict()
         #: vehicle -> arrivals (monotonic s, oldest first) of its link's inputs handed to the
         #: worker's queue and not taken yet: appended on the link's thread, taken by the worker
         self._link_inputs: dict[int, collections.deque] = {v: collections.deque() for v in config.vehicles}
@@ -849,7 +853,11 @@ class Service:
             return
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
         if sample.source_info is not None:   # whose bearings a sample-miss event is about
-            self._bearing_sources[str(sample.source_info.source_id)] = vehicle
+            source = str(sample.source_info.source_id)
+            self._bearing_sources[source] = vehicle
+            self._bearing_sources.move_to_end(source)
+            if len(self._bearing_sources) > BEARING_SOURCES:   # the longest silent is forgotten
+                self._bearing_sources.popitem(last=False)
         self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter(), attachment))
 
     def _on_bearing_miss(self, miss: Any) -> None:

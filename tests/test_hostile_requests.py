@@ -345,3 +345,29 @@ def test_oversized_bearings_while_the_worker_is_busy_hold_bounded_memory(tmp_pat
         pub.undeclare()
         pair.b.close()
         pair.a.close()
+
+
+def test_bearings_from_ever_new_publishers_keep_a_bounded_record_of_their_sources(tmp_path):
+    """Each bearing publisher's Zenoh id is remembered (the sample-miss listener names a
+    source, not a vehicle), but a peer can make new ids without end: the service keeps the
+    BEARING_SOURCES latest, the newest among them, and every bearing is still counted."""
+    from robustloc.service.daemon import BEARING_SOURCES
+
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    try:
+        with Service(config, session=pair.a) as svc:
+            wait_service_reachable(pair.b)
+            n = BEARING_SOURCES + 500
+            last = None
+            for _ in range(n):
+                pub = pair.b.declare_publisher(keys.bearing("robustloc", 1))
+                pub.put(b"not json", source_info=zenoh.SourceInfo(pub.id, 1))
+                last = str(pub.id)
+                pub.undeclare()
+            assert wait_until(lambda: svc.core.counters["rejected.bearing"] == n, 30), svc.core.counters
+            assert len(svc._bearing_sources) == BEARING_SOURCES
+            assert svc._bearing_sources[last] == 1
+    finally:
+        pair.b.close()
+        pair.a.close()
