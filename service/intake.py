@@ -24,7 +24,7 @@ import dataclasses
 import math
 
 from robustloc.bridges.messages import Bearing, MessageError
-from robustloc.errors import one_line
+from robustloc.errors import one_line, shown
 from robustloc.graphs.criteria import covariance_criteria
 from robustloc.graphs.models import uniform_std
 from robustloc.graphs.records import BEARING_STD_MAX
@@ -36,6 +36,10 @@ HOLD_TIMEOUT = 0.5      # s wall a bearing waits for telemetry to reach its time
 HOLD_LEAD = 0.1         # s a bearing may lead the newest telemetry by, beyond one telemetry period, when it is judged
 UNKNOWN_TELEMETRY_PERIOD = 1.0   # s assumed between telemetry samples until two have come
 MAX_EARLY = 256         # bearings kept per vehicle before its first position
+#: bearings stamped ahead of a vehicle's telemetry that may wait for it at once (a 100 Hz
+#: sensor on a 4 Hz telemetry keeps about 50); past it one is refused, so a flood of them
+#: costs neither memory nor the duplicate check's scan of what waits without bound
+MAX_HELD = 256
 MIN_MOVE = 1e-3         # fraction of a step below which telemetry jitter is not a move (no odometry)
 MAX_PAYLOAD = 64 * 1024  # bytes of a bearing or request payload; larger ones are refused unparsed
 BOOT_CLOCK_RESOLUTION = 1e-3  # s: time_boot_ms
@@ -165,6 +169,11 @@ class BearingIntake:
                 self._refuse_bearing(b.vehicle,
                     f"vehicle {b.vehicle} {b.sensor} seq {b.seq} at {b.time:.3f} s is already "
                     f"journaled with another azimuth ({known:.6f} rad): conflict, refused")
+            return
+        if len(vs.held) >= MAX_HELD and b.time > vs.telemetry_time + 1e-9:   # before the scan of what waits
+            self.counters["bearing.held_full"] += 1
+            self._refuse_bearing(b.vehicle, f"vehicle {b.vehicle} {shown(b.sensor)} seq {b.seq}: {MAX_HELD} "
+                                            "bearings stamped ahead of its telemetry already wait for it: refused")
             return
         if vs.held and any(bearing_key(h.sensor, h.seq, h.time, h.azimuth) == key for _w, h in vs.held):
             self.counters["bearing.already_held"] += 1

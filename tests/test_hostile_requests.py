@@ -371,3 +371,39 @@ def test_bearings_from_ever_new_publishers_keep_a_bounded_record_of_their_source
     finally:
         pair.b.close()
         pair.a.close()
+
+
+def test_a_flood_of_bearings_ahead_of_the_telemetry_waits_bounded_and_costs_linear_time(tmp_path, zenoh_session):
+    """20 000 bearings stamped just ahead of the vehicle's telemetry, each its own (seq): at
+    most MAX_HELD wait for it, the rest are refused at once (``bearing.held_full``), so the
+    worker's CPU grows with the flood, not with its square (each bearing was checked against
+    every one waiting: 8 000 took 8.6 s of CPU, 2026-12-18); what waited is judged as before."""
+    import time as _time
+
+    from robustloc.bridges.messages import Bearing
+    from robustloc.service.intake import MAX_HELD
+    from test_fuzz_service import Rig
+
+    rig = Rig(tmp_path, zenoh_session)
+    try:
+        core, n = rig.core, 20_000
+        refused = core.counters["rejected.bearing"]
+        cpu = _time.process_time()
+        for i in range(n):
+            b = Bearing(vehicle=1, time=rig.t + 0.05, azimuth=1.0, frame="world", sigma=0.1, seq=100 + i)
+            core.handle_bearing_payload(1, b.to_bytes(), rig.now)
+        cpu = _time.process_time() - cpu
+        assert len(core.vehicles[1].held) == MAX_HELD
+        assert core.counters["bearing.held_full"] == n - MAX_HELD
+        assert core.counters["rejected.bearing"] - refused == n - MAX_HELD
+        assert cpu < 0.5 * n / 2_000, f"{cpu:.1f} s of CPU for {n} bearings"   # linear: about 0.07 ms each
+        # while they fill the room, even a copy of one that waits is refused (before any scan of them)
+        core.handle_bearing_payload(1, Bearing(vehicle=1, time=rig.t + 0.05, azimuth=1.0, frame="world", sigma=0.1,
+                                               seq=100).to_bytes(), rig.now)
+        assert core.counters["bearing.held_full"] == n - MAX_HELD + 1 and len(core.vehicles[1].held) == MAX_HELD
+        rig.now += 5.0   # their wait is over, the telemetry never came: each judged, none kept
+        core.tick(rig.now)
+        core.flush(rig.now)
+        assert core.vehicles[1].held == []
+    finally:
+        rig.close()
