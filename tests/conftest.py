@@ -30,6 +30,7 @@ import signal
 import socket
 import sqlite3
 import subprocess
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -136,6 +137,27 @@ def wait_service_reachable(session: zenoh.Session, prefix: str = "robustloc", ti
         key = f"{prefix}/service/{name}"
         assert wait_until(lambda key=key: [r for r in session.get(key, timeout=2.0) if r.ok], timeout), \
             f"no reply on {key}"
+
+
+@contextlib.contextmanager
+def worker_held(svc: Any, hold: float = 30.0) -> Iterator[None]:
+    """A running Service's worker held inside a long step (its periodic tick blocks, as in a
+    long estimator update) from entry until exit (at most ``hold`` s): what the Zenoh
+    callbacks do on their own, before the worker's turn, is then what a test sees."""
+    busy, release = threading.Event(), threading.Event()
+    tick = svc.core.tick
+
+    def long_step(now: float) -> None:
+        busy.set()
+        release.wait(hold)
+        tick(now)
+
+    svc.core.tick = long_step
+    assert busy.wait(5), "the worker did not reach its tick"
+    try:
+        yield
+    finally:
+        release.set()
 
 
 @contextlib.contextmanager

@@ -13,7 +13,7 @@ import time
 import zenoh
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from conftest import open_zenoh_pair, query_json, wait_service_reachable, wait_until, zenoh_config
+from conftest import open_zenoh_pair, query_json, wait_service_reachable, wait_until, worker_held, zenoh_config
 from robustloc.bridges import autopilot, keys
 from robustloc.bridges.autopilot import GUIDED, HOLD, GoTo, Mode
 from robustloc.bridges.geodesy import local_to_geodetic
@@ -262,17 +262,7 @@ def test_an_oversized_request_is_refused_at_the_door_while_the_worker_is_busy(tm
         with Service(config, session=pair.a) as svc:
             wait_service_reachable(pair.b)
             events = svc.core.journal.appended
-            busy, release = threading.Event(), threading.Event()
-            tick = svc.core.tick
-
-            def long_step(now):   # the worker inside a long update
-                busy.set()
-                release.wait(10)
-                tick(now)
-
-            svc.core.tick = long_step
-            assert busy.wait(5)
-            try:
+            with worker_held(svc):   # the worker inside a long update
                 for name in ("config", "mission", "health"):
                     key = keys.service_queryable("robustloc", name)
                     t0 = time.monotonic()
@@ -282,8 +272,6 @@ def test_an_oversized_request_is_refused_at_the_door_while_the_worker_is_busy(tm
                     error = json.loads(replies[0].ok.payload.to_bytes())
                     want = "read-only" if name == "health" else f"exceeds {MAX_PAYLOAD}"
                     assert error["ok"] is False and want in error["error"] and "\n" not in error["error"], error
-            finally:
-                release.set()
             assert wait_until(lambda: [svc.core.counters[f"rejected.{n}"] for n in ("config", "mission", "health")]
                               == [1, 1, 1], 5), svc.core.counters
             assert svc.core.mission == "idle" and svc.core.config == config and svc.core.journal.appended == events

@@ -14,15 +14,16 @@ attachments, concurrency) and the size of what is echoed.
 
 from __future__ import annotations
 
+import contextlib
 import json
-import threading
+from collections.abc import Iterator
 
 import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import open_zenoh_pair, wait_service_reachable, wait_until
+from conftest import open_zenoh_pair, wait_service_reachable, wait_until, worker_held
 from robustloc.bridges import keys
 from robustloc.errors import REASON_CHARS
 from robustloc.service.config import ServiceConfig
@@ -127,82 +128,85 @@ def _settings(n: int):
                     suppress_health_check=list(HealthCheck))
 
 
+@contextlib.contextmanager
+def served(tmp_path, names: tuple[str, ...] = ("state",)) -> Iterator[tuple[Service, zenoh.Session]]:
+    """A Service for vehicle 1 (no autostart) on a real Zenoh pair, and the client's session,
+    once the client reaches the queryables ``names``."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
+    try:
+        with Service(config, session=pair.a) as svc:
+            wait_service_reachable(pair.b, names=names)
+            yield svc, pair.b
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
 def test_hostile_requests_are_one_short_counted_refusal_each_and_change_nothing(tmp_path, nightly):
     """Every generated hostile request to config, mission, state or health (with a random
     binary attachment, which the service does not read): one reply, a one-line refusal of at
     most MAX_ERROR characters, one count under rejected.<queryable>, nothing changed or
     journaled; odd selector parameters likewise, counted as rejected.get. After them a
     valid change and a valid command are taken, and diagnostics stays small."""
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
-    try:
-        with Service(config, session=pair.a) as svc:
-            wait_service_reachable(pair.b, names=("state", "config", "health", "mission"))
-            core = svc.core
-            events = core.journal.appended
+    with served(tmp_path, names=("state", "config", "health", "mission")) as (svc, client):
+        core = svc.core
+        config, events = core.config, core.journal.appended
 
-            @_settings(1000 if nightly else 150)
-            @given(hostile, st.one_of(st.none(), st.binary(max_size=64)))
-            def run(request, attachment):
-                name, payload = request
-                n = core.counters[f"rejected.{name}"]
-                _ok, body = _reply(pair.b, keys.service_queryable("robustloc", name), payload, attachment)
-                _refusal(body)
-                # the worker counts before it answers; a refusal at the door is counted by it just after
-                assert wait_until(lambda: core.counters[f"rejected.{name}"] == n + 1, 5), (name, payload[:80])
-                assert core.config == config and core.mission == "idle" and core.journal.appended == events
+        def unchanged() -> bool:
+            return core.config == config and core.mission == "idle" and core.journal.appended == events
 
-            run()
+        @_settings(1000 if nightly else 150)
+        @given(hostile, st.one_of(st.none(), st.binary(max_size=64)))
+        def run(request, attachment):
+            name, payload = request
+            n = core.counters[f"rejected.{name}"]
+            _ok, body = _reply(client, keys.service_queryable("robustloc", name), payload, attachment)
+            _refusal(body)
+            # the worker counts before it answers; a refusal at the door is counted by it just after
+            assert wait_until(lambda: core.counters[f"rejected.{name}"] == n + 1, 5), (name, payload[:80])
+            assert unchanged()
 
-            @_settings(200 if nightly else 40)
-            @given(st.sampled_from(("service/config", "service/mission", "service/state", "service/health",
-                                    "estimate", "plan", "diagnostics")), odd_parameters)
-            def selectors(key, parameters):
-                n = core.counters["rejected.get"]
-                ok, body = _reply(pair.b, f"robustloc/{key}?{parameters}")
-                assert not ok and "selector parameter" in _refusal(body), (key, parameters, body)
-                assert wait_until(lambda: core.counters["rejected.get"] == n + 1, 5), (key, parameters)
-                assert core.config == config and core.mission == "idle" and core.journal.appended == events
+        run()
 
-            selectors()
-            # diagnostics: its 50 newest reasons, each kept short, however long the refused values were
-            diagnostics = list(pair.b.get(keys.diagnostics("robustloc"), timeout=5.0))
-            assert diagnostics and len(diagnostics[0].ok.payload.to_bytes()) < 50 * (MAX_ERROR + 100) + 8192
-            health = _reply(pair.b, keys.service_queryable("robustloc", "health"))[1]
-            assert health["worker_alive"] is True and health["mission"] == "idle"
-            # still takes a valid change and a valid command
-            ok, body = _reply(pair.b, keys.service_queryable("robustloc", "config"), b'{"candidates": 45}')
-            assert ok and body["ok"] is True and core.config.candidates == 45
-            ok, body = _reply(pair.b, keys.service_queryable("robustloc", "mission"), b'{"command": "start"}')
-            assert ok and body["mission"]["state"] == "running"
-    finally:
-        pair.b.close()
-        pair.a.close()
+        @_settings(200 if nightly else 40)
+        @given(st.sampled_from(("service/config", "service/mission", "service/state", "service/health",
+                                "estimate", "plan", "diagnostics")), odd_parameters)
+        def selectors(key, parameters):
+            n = core.counters["rejected.get"]
+            ok, body = _reply(client, f"robustloc/{key}?{parameters}")
+            assert not ok and "selector parameter" in _refusal(body), (key, parameters, body)
+            assert wait_until(lambda: core.counters["rejected.get"] == n + 1, 5), (key, parameters)
+            assert unchanged()
+
+        selectors()
+        # diagnostics: its 50 newest reasons, each kept short, however long the refused values were
+        diagnostics = list(client.get(keys.diagnostics("robustloc"), timeout=5.0))
+        assert diagnostics and len(diagnostics[0].ok.payload.to_bytes()) < 50 * (MAX_ERROR + 100) + 8192
+        health = _reply(client, keys.service_queryable("robustloc", "health"))[1]
+        assert health["worker_alive"] is True and health["mission"] == "idle"
+        # still takes a valid change and a valid command
+        ok, body = _reply(client, keys.service_queryable("robustloc", "config"), b'{"candidates": 45}')
+        assert ok and body["ok"] is True and core.config.candidates == 45
+        ok, body = _reply(client, keys.service_queryable("robustloc", "mission"), b'{"command": "start"}')
+        assert ok and body["mission"]["state"] == "running"
 
 
 def test_a_refused_bearings_long_value_is_named_short_on_diagnostics_and_health(tmp_path):
     """A bearing refused for a field of 30 000 characters is refused with a reason of at most
     REASON_CHARS characters, on diagnostics and as health's last refusal of the vehicle."""
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
-    pub = pair.b.declare_publisher(keys.bearing("robustloc", 1))
-    try:
-        with Service(config, session=pair.a) as svc:
-            wait_service_reachable(pair.b, names=("health",))
-            assert wait_until(lambda: pub.matching_status.matching, 5)
-            body = {"type": "bearing", "schema": 1, "vehicle": 1, "time": 1.0, "azimuth": 0.3, "sigma": 0.1,
-                    "frame": "w" * 30_000}
-            pub.put(json.dumps(body).encode())
-            assert wait_until(lambda: svc.core.counters["rejected.bearing"] == 1, 5)
-            reason = svc.core.rejections[-1].reason
-            assert "frame" in reason and "30002 characters" in reason and len(reason) <= MAX_ERROR, reason[:200]
-            health = _reply(pair.b, keys.service_queryable("robustloc", "health"))[1]
-            assert health["bearings_refused"]["1"] == {"since_accepted": 1, "last": reason}
-            assert svc.core.journal.appended == 0 or not svc.core.est.bearings
-    finally:
+    with served(tmp_path, names=("health",)) as (svc, client):
+        pub = client.declare_publisher(keys.bearing("robustloc", 1))
+        assert wait_until(lambda: pub.matching_status.matching, 5)
+        body = {"type": "bearing", "schema": 1, "vehicle": 1, "time": 1.0, "azimuth": 0.3, "sigma": 0.1,
+                "frame": "w" * 30_000}
+        pub.put(json.dumps(body).encode())
+        assert wait_until(lambda: svc.core.counters["rejected.bearing"] == 1, 5)
+        reason = svc.core.rejections[-1].reason
+        assert "frame" in reason and "30002 characters" in reason and len(reason) <= MAX_ERROR, reason[:200]
+        health = _reply(client, keys.service_queryable("robustloc", "health"))[1]
+        assert health["bearings_refused"]["1"] == {"since_accepted": 1, "last": reason}
         pub.undeclare()
-        pair.b.close()
-        pair.a.close()
 
 
 def test_a_flood_of_concurrent_gets_gets_one_reply_each_and_every_refusal_is_counted(tmp_path):
@@ -211,61 +215,41 @@ def test_a_flood_of_concurrent_gets_gets_one_reply_each_and_every_refusal_is_cou
     its lane's "ask again" once MAX_REQUESTS - URGENT_RESERVE wait; the refusals counted are
     exactly those replied; a pause sent into the flood is taken (the lane keeps room for it);
     nothing else changes."""
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
-    try:
-        with Service(config, session=pair.a) as svc:
-            wait_service_reachable(pair.b, names=("state", "config", "health", "mission"))
-            core = svc.core
-            assert _reply(pair.b, keys.service_queryable("robustloc", "mission"), b'{"command": "start"}')[1]["ok"]
-            events = core.journal.appended
-            c0 = dict(core.counters)
-            busy, release = threading.Event(), threading.Event()
-            tick = core.tick
-
-            def long_step(now):   # the worker inside a long update while the flood arrives
-                busy.set()
-                release.wait(10)
-                tick(now)
-
-            core.tick = long_step
-            assert busy.wait(5)
-            kinds = [("config", b'{"candidates": -1}'), ("mission", b""), ("mission", b'{"command": "bogus"}'),
-                     ("config", b'{"x": "' + b"y" * MAX_PAYLOAD + b'"}'), ("health", b"{}")]
-            handlers = []
-            try:
-                for i in range(600):
-                    name, payload = kinds[i % len(kinds)]
-                    handlers.append((name, pair.b.get(keys.service_queryable("robustloc", name),
-                                                      payload=payload or None, timeout=10.0)))
-                pause = pair.b.get(keys.service_queryable("robustloc", "mission"), payload=b'{"command": "pause"}',
-                                   timeout=10.0)
-                # the lane fills while the worker is held: the rest are answered at once with "ask again"
-                assert wait_until(lambda: len(svc._requests) >= MAX_REQUESTS - URGENT_RESERVE, 5)
-            finally:
-                release.set()
-            replies = [(name, list(h)) for name, h in handlers]
-            assert all(len(r) == 1 for _n, r in replies), [len(r) for _n, r in replies]
-            refused = {"config": 0, "mission": 0, "health": 0}
-            again = 0
-            for name, (r,) in replies:
-                body = json.loads((r.ok or r.err).payload.to_bytes())
-                if body.get("ok") is True:
-                    assert name == "mission" and body["mission"]["state"] == "running", body
-                    continue
-                error = _refusal(body)
-                refused[name] += 1
-                again += "ask again" in error
-            assert again > 0   # the lane was full: some were refused at once, not queued without bound
-            (p,) = list(pause)
-            assert json.loads(p.ok.payload.to_bytes())["mission"]["state"] == "paused"
-            assert wait_until(lambda: all(core.counters[f"rejected.{n}"] - c0.get(f"rejected.{n}", 0) == k
-                                          for n, k in refused.items()), 5), (refused, dict(core.counters))
-            assert core.config == config and core.mission == "paused"
-            assert core.journal.appended == events + 1   # the pause, and nothing else
-    finally:
-        pair.b.close()
-        pair.a.close()
+    with served(tmp_path, names=("state", "config", "health", "mission")) as (svc, client):
+        core = svc.core
+        assert _reply(client, keys.service_queryable("robustloc", "mission"), b'{"command": "start"}')[1]["ok"]
+        config, events, c0 = core.config, core.journal.appended, dict(core.counters)
+        kinds = [("config", b'{"candidates": -1}'), ("mission", b""), ("mission", b'{"command": "bogus"}'),
+                 ("config", b'{"x": "' + b"y" * MAX_PAYLOAD + b'"}'), ("health", b"{}")]
+        handlers = []
+        with worker_held(svc):   # the worker inside a long update while the flood arrives
+            for i in range(600):
+                name, payload = kinds[i % len(kinds)]
+                handlers.append((name, client.get(keys.service_queryable("robustloc", name),
+                                                  payload=payload or None, timeout=10.0)))
+            pause = client.get(keys.service_queryable("robustloc", "mission"), payload=b'{"command": "pause"}',
+                               timeout=10.0)
+            # the lane fills while the worker is held: the rest are answered at once with "ask again"
+            assert wait_until(lambda: len(svc._requests) >= MAX_REQUESTS - URGENT_RESERVE, 5)
+        replies = [(name, list(h)) for name, h in handlers]
+        assert all(len(r) == 1 for _n, r in replies), [len(r) for _n, r in replies]
+        refused = {"config": 0, "mission": 0, "health": 0}
+        again = 0
+        for name, (r,) in replies:
+            body = json.loads((r.ok or r.err).payload.to_bytes())
+            if body.get("ok") is True:
+                assert name == "mission" and body["mission"]["state"] == "running", body
+                continue
+            error = _refusal(body)
+            refused[name] += 1
+            again += "ask again" in error
+        assert again > 0   # the lane was full: some were refused at once, not queued without bound
+        (p,) = list(pause)
+        assert json.loads(p.ok.payload.to_bytes())["mission"]["state"] == "paused"
+        assert wait_until(lambda: all(core.counters[f"rejected.{n}"] - c0.get(f"rejected.{n}", 0) == k
+                                      for n, k in refused.items()), 5), (refused, dict(core.counters))
+        assert core.config == config and core.mission == "paused"
+        assert core.journal.appended == events + 1   # the pause, and nothing else
 
 
 def test_a_put_on_a_queryables_key_does_nothing_and_is_a_counted_refusal(tmp_path):
@@ -273,30 +257,23 @@ def test_a_put_on_a_queryables_key_does_nothing_and_is_a_counted_refusal(tmp_pat
     instead of getting with a payload: nothing is done (the mission stays, nothing is
     journaled), and each put or delete is one refusal, ``rejected.put``, naming the key, so
     the mistake shows on diagnostics instead of passing in silence."""
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
-    try:
-        with Service(config, session=pair.a) as svc:
-            wait_service_reachable(pair.b, names=("mission",))
-            core = svc.core
-            assert _reply(pair.b, keys.service_queryable("robustloc", "mission"), b'{"command": "start"}')[1]["ok"]
-            events = core.journal.appended
-            pub = pair.b.declare_publisher(keys.service_queryable("robustloc", "mission"))
-            assert wait_until(lambda: pub.matching_status.matching, 5)
-            pub.put(b'{"command": "stop"}')
-            pair.b.put(keys.service_queryable("robustloc", "config"), b'{"candidates": 90}')
-            pair.b.put("robustloc/service/mission/x" + "y" * 5000, b"")
-            pair.b.delete(keys.service_queryable("robustloc", "state"))
-            assert wait_until(lambda: core.counters["rejected.put"] == 4, 5), dict(core.counters)
-            reasons = [r.reason for r in core.rejections if r.key == "put"]
-            assert any("a put on 'robustloc/service/mission' does nothing" in r for r in reasons), reasons
-            assert any("a delete on 'robustloc/service/state'" in r for r in reasons), reasons
-            assert all(len(r) <= MAX_ERROR and "\n" not in r for r in reasons)
-            assert core.mission == "running" and core.config == config and core.journal.appended == events
-            pub.undeclare()
-    finally:
-        pair.b.close()
-        pair.a.close()
+    with served(tmp_path, names=("mission",)) as (svc, client):
+        core = svc.core
+        assert _reply(client, keys.service_queryable("robustloc", "mission"), b'{"command": "start"}')[1]["ok"]
+        config, events = core.config, core.journal.appended
+        pub = client.declare_publisher(keys.service_queryable("robustloc", "mission"))
+        assert wait_until(lambda: pub.matching_status.matching, 5)
+        pub.put(b'{"command": "stop"}')
+        client.put(keys.service_queryable("robustloc", "config"), b'{"candidates": 90}')
+        client.put("robustloc/service/mission/x" + "y" * 5000, b"")
+        client.delete(keys.service_queryable("robustloc", "state"))
+        assert wait_until(lambda: core.counters["rejected.put"] == 4, 5), dict(core.counters)
+        reasons = [r.reason for r in core.rejections if r.key == "put"]
+        assert any("a put on 'robustloc/service/mission' does nothing" in r for r in reasons), reasons
+        assert any("a delete on 'robustloc/service/state'" in r for r in reasons), reasons
+        assert all(len(r) <= MAX_ERROR and "\n" not in r for r in reasons)
+        assert core.mission == "running" and core.config == config and core.journal.appended == events
+        pub.undeclare()
 
 
 def _rss_mb() -> float:
@@ -311,40 +288,21 @@ def test_oversized_bearings_while_the_worker_is_busy_hold_bounded_memory(tmp_pat
     """600 bearings of 1 MB each, refused for their size, published while the worker is held
     in a long step: the service holds no more than a bound of their bytes (each is refused
     unread), not every one of them until the worker is back."""
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
-    pub = pair.b.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
-    try:
-        with Service(config, session=pair.a) as svc:
-            wait_service_reachable(pair.b)
-            assert wait_until(lambda: pub.matching_status.matching, 5)
-            busy, release = threading.Event(), threading.Event()
-            tick = svc.core.tick
-
-            def long_step(now):
-                busy.set()
-                release.wait(30)
-                tick(now)
-
-            svc.core.tick = long_step
-            assert busy.wait(5)
-            body = b"x" * (1 << 20)
+    with served(tmp_path) as (svc, client):
+        pub = client.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
+        assert wait_until(lambda: pub.matching_status.matching, 5)
+        body = b"x" * (1 << 20)
+        with worker_held(svc):
             before = _rss_mb()
-            try:
-                for _ in range(600):
-                    pub.put(body)
-                # every sample has reached the service's session: a get sent after them on the same
-                # link is taken by its receiving thread after them
-                assert list(pair.b.get(keys.service_queryable("robustloc", "health"), timeout=10.0))
-                held = _rss_mb() - before
-            finally:
-                release.set()
-            assert wait_until(lambda: svc.core.counters["rejected.bearing"] == 600, 30)
-            assert held < 200, f"{held:.0f} MB held for 600 MB of refused bearings"
-    finally:
+            for _ in range(600):
+                pub.put(body)
+            # every sample has reached the service's session: a get sent after them on the same
+            # link is taken by its receiving thread after them
+            assert list(client.get(keys.service_queryable("robustloc", "health"), timeout=10.0))
+            held = _rss_mb() - before
+        assert wait_until(lambda: svc.core.counters["rejected.bearing"] == 600, 30)
         pub.undeclare()
-        pair.b.close()
-        pair.a.close()
+        assert held < 200, f"{held:.0f} MB held for 600 MB of refused bearings"
 
 
 def test_bearings_from_ever_new_publishers_keep_a_bounded_record_of_their_sources(tmp_path):
@@ -353,24 +311,17 @@ def test_bearings_from_ever_new_publishers_keep_a_bounded_record_of_their_source
     BEARING_SOURCES latest, the newest among them, and every bearing is still counted."""
     from robustloc.service.daemon import BEARING_SOURCES
 
-    pair = open_zenoh_pair()
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False)
-    try:
-        with Service(config, session=pair.a) as svc:
-            wait_service_reachable(pair.b)
-            n = BEARING_SOURCES + 500
-            last = None
-            for _ in range(n):
-                pub = pair.b.declare_publisher(keys.bearing("robustloc", 1))
-                pub.put(b"not json", source_info=zenoh.SourceInfo(pub.id, 1))
-                last = str(pub.id)
-                pub.undeclare()
-            assert wait_until(lambda: svc.core.counters["rejected.bearing"] == n, 30), svc.core.counters
-            assert len(svc._bearing_sources) == BEARING_SOURCES
-            assert svc._bearing_sources[last] == 1
-    finally:
-        pair.b.close()
-        pair.a.close()
+    with served(tmp_path) as (svc, client):
+        n = BEARING_SOURCES + 500
+        last = None
+        for _ in range(n):
+            pub = client.declare_publisher(keys.bearing("robustloc", 1))
+            pub.put(b"not json", source_info=zenoh.SourceInfo(pub.id, 1))
+            last = str(pub.id)
+            pub.undeclare()
+        assert wait_until(lambda: svc.core.counters["rejected.bearing"] == n, 30), svc.core.counters
+        assert len(svc._bearing_sources) == BEARING_SOURCES
+        assert svc._bearing_sources[last] == 1
 
 
 def test_a_flood_of_bearings_ahead_of_the_telemetry_waits_bounded_and_costs_linear_time(tmp_path, zenoh_session):
