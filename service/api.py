@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from robustloc.errors import ConfigError, RobustlocError, StorageError
+from robustloc.errors import ConfigError, RobustlocError, StorageError, one_line, shown
 from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.intake import MAX_PAYLOAD
@@ -122,6 +122,28 @@ REPLY_SCHEMAS = {
     },
 }
 
+#: JSON Schemas of the requests a client sends: the payload of a get on ``service/config``
+#: (a change) and on ``service/mission`` (a command). Types and names only: the ranges are
+#: the service's to check, and it answers a value out of them with its refusal.
+REQUEST_SCHEMAS = {
+    "config-request": {
+        "title": "ServiceConfigChange",
+        "description": "A run-time config change, the payload of a get on service/config: one or more run-time "
+                       "keys, each name once; integers without a fraction (90, not 90.0); the ranges are checked "
+                       "by the service (docs/configuration.md).",
+        "type": "object", "minProperties": 1, "additionalProperties": False, "properties": _RUNTIME_PROPERTIES,
+    },
+    "mission-request": {
+        "title": "ServiceMissionCommand",
+        "description": "A mission command, the payload of a get on service/mission (without a payload: the "
+                       "status); vehicle only with resume, to hand that vehicle back.",
+        "type": "object", "required": ["command"], "additionalProperties": False,
+        "properties": {"command": {"enum": ["start", "pause", "resume", "stop", "status"]},
+                       "vehicle": {"type": ["integer", "null"], "minimum": 1, "maximum": 255}},
+        "if": {"required": ["vehicle"], "properties": {"vehicle": {"type": "integer"}}},
+        "then": {"properties": {"command": {"const": "resume"}}},
+    },
+}
 
 #: the run-time keys that end a mission when met (refused once it is completed)
 BUDGET_KEYS = ("max_steps", "covariance_budget")
@@ -222,8 +244,8 @@ class ServiceApi:
         if vehicle is not None:
             vs_one = self.vehicles.get(vehicle)
             if command != "resume" or vs_one is None:
-                why = (f"unknown vehicle {vehicle!r}" if vs_one is None and command == "resume"
-                       else f"a vehicle is named only with resume, not {command!r}")
+                why = (f"unknown vehicle {shown(vehicle)}" if vs_one is None and command == "resume"
+                       else f"a vehicle is named only with resume, not {shown(command)}")
                 self.reject("mission", why)
                 raise ConfigError(why)
         if command in (None, "", "status"):
@@ -261,8 +283,8 @@ class ServiceApi:
             if self.mission not in (Mission.STOPPED, Mission.COMPLETED):
                 self._set_mission(Mission.STOPPED, "request")
         else:
-            self.reject("mission", f"unknown mission command {command!r}")
-            raise ConfigError(f"unknown mission command {command!r}: use start, pause, resume, stop or status")
+            self.reject("mission", f"unknown mission command {shown(command)}")
+            raise ConfigError(f"unknown mission command {shown(command)}: use start, pause, resume, stop or status")
         status = self.mission_status()
         if command in ALREADY.get(was, ()) and not changed:
             status["note"] = f"already {was}"
@@ -334,15 +356,10 @@ class ServiceApi:
         """Answer a ``config`` or ``mission`` queryable request with a payload (JSON bytes):
         ``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``; every refusal is counted."""
         try:
-            if name in ("state", "health") and payload:
-                # reads: a payload makes a get a write, and these have nothing to write (whatever
-                # the payload is: JSON or not, small or large, the answer is this one)
-                why = read_only_refusal(f"service/{name}")
+            why = unread_refusal(name, len(payload))
+            if why is not None:
                 self.reject(name, why)
                 raise ConfigError(why)
-            if len(payload) > MAX_PAYLOAD:
-                self.reject(name, f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
-                raise ConfigError(f"request of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
             try:
                 # no payload is a read: for service/mission, its status
                 request = _DECODE_REQUEST(payload.decode("utf-8")) if payload \
@@ -370,7 +387,7 @@ class ServiceApi:
         except StorageError:
             raise   # not a refused request: the service cannot go on (fail-stop)
         except RobustlocError as exc:
-            return {"ok": False, "error": str(exc)}
+            return {"ok": False, "error": one_line(str(exc))}
 
     def mission_status(self) -> dict[str, Any]:
         return {"state": self.mission, "reason": self.mission_reason,
@@ -471,6 +488,20 @@ def read_only_refusal(what: str) -> str:
     return f"{what} is read-only: a get with a payload is a write; send it without one"
 
 
+def unread_refusal(name: str, size: int) -> str | None:
+    """Why a request of ``size`` payload bytes on queryable ``service/<name>`` is refused
+    before its payload is read, if it is: any payload on the reads ``state`` and ``health``
+    (a payload makes a get a write, and these have nothing to write: whatever the payload
+    is, JSON or not, small or large, the answer is this one), more than MAX_PAYLOAD bytes on
+    the others. The daemon refuses an oversized one at the door with it, so that a flood of
+    large requests is not copied and held for the worker."""
+    if name in ("state", "health") and size:
+        return read_only_refusal(f"service/{name}")
+    if size > MAX_PAYLOAD:
+        return f"request of {size} bytes exceeds {MAX_PAYLOAD}"
+    return None
+
+
 def health_now(health: dict[str, Any], problems: list[str], worker_alive: bool, uptime_s: float,
                last_update_age_s: float | None, **fields: Any) -> dict[str, Any]:
     """The ``service/health`` reply as of the moment a get is answered: ``health`` (the
@@ -520,7 +551,7 @@ def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     if len(obj) != len(pairs):
         seen: set[str] = set()
         dup = next(k for k, _ in pairs if k in seen or seen.add(k))
-        raise ValueError(f"key {dup!r} appears more than once")
+        raise ValueError(f"key {shown(dup)} appears more than once")
     return obj
 
 
