@@ -204,7 +204,8 @@ def test_every_field_of_every_payload_is_named_where_its_readers_look(schema):
 
     loaded = json.loads((ROOT / "docs" / "schemas" / schema).read_text())
     fields = _fields(loaded, loaded.get("$defs", {}))
-    assert len(fields) >= 5, fields
+    # the walk reached every top-level property (a small request schema has two)
+    assert fields and {(k,) for k in loaded.get("properties", {})} <= fields, fields
     page = ROOT / ("sim/README.md" if schema.startswith("truth") else "docs/api.md")
     text = page.read_text()
     missing = sorted(".".join(f) for f in fields if not re.search(rf"[`\"]{re.escape(f[-1])}[`\"]", text))
