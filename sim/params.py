@@ -134,9 +134,11 @@ class ParamTable:
         return v
 
 
-def param_value_message(mav: Any, table: ParamTable, p: Param) -> Any:
-    """PARAM_VALUE of ``p`` in ``table`` (its value as a float, its index and the table's size)."""
-    return mav.param_value_encode(p.name.encode("ascii"), float(p.value), p.type, len(table), table.index(p.name))
+def param_value_message(mav: Any, table: ParamTable, p: Param, index: int | None = None) -> Any:
+    """PARAM_VALUE of ``p`` in ``table``: its value as a float, the table's size and ``index``
+    (None: its own; ArduPilot says -1, 65535 on the wire, answering a read by name or a set)."""
+    index = table.index(p.name) if index is None else index
+    return mav.param_value_encode(p.name.encode("ascii"), float(p.value), p.type, len(table), index & 0xFFFF)
 
 
 def param_name(param_id: Any) -> str:

@@ -51,6 +51,10 @@ _IGNORE_X, _IGNORE_Y, _IGNORE_Z = 1, 2, 4
 _MUST_IGNORE = 8 | 16 | 32 | 64 | 128 | 256 | 1024 | 2048
 _SUPPORTED_FRAMES = (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED, M.MAV_FRAME_BODY_NED,
                      M.MAV_FRAME_BODY_OFFSET_NED)
+#: m/s, the least speed DO_CHANGE_SPEED sets (AR_WPNav's AR_WPNAV_SPEED_MIN)
+MIN_SPEED = 0.05
+#: DO_CHANGE_SPEED speed types Rover denies: climb, descent (SPEED_TYPE_CLIMB_SPEED, _DESCENT_SPEED, _ENUM_END)
+_NO_ROVER_SPEED_TYPES = (2, 3, 4)
 
 
 @dataclass(frozen=True)
@@ -96,6 +100,8 @@ class Rover(RoverMotion):
         self.component = int(self.params["MAV_COMP_ID"])
         self._mav = M.MAVLink(None, srcSystem=self.system, srcComponent=self.component)
         self.transports: list[Transport] = []
+        #: the link the message being handled came on (None: not known): its answers go there
+        self._asker: Transport | None = None
         self.rejected_sysid = 0
 
         self.boot_us = 0     # sim time of the last (re)boot: time_boot_ms counts from here
@@ -122,11 +128,26 @@ class Rover(RoverMotion):
     # --- outputs -----------------------------------------------------------------------
 
     def _send(self, msg: Any) -> None:
+        """To every link (ArduPilot's streams, texts and a parameter's new value go to all channels)."""
         for t in list(self.transports):
-            try:
-                t.send(msg)
-            except (OSError, TransportError) as exc:
-                logger.warning("transport %r failed to send %s: %s", t, msg.get_type(), exc)
+            self._send_on(t, msg)
+
+    def _reply(self, msg: Any) -> None:
+        """To the link the request being handled came on, as ArduPilot answers a parameter
+        read or list, a TIMESYNC, a message request or interval query (GCS_Param.cpp,
+        GCS_Common.cpp: on ``chan``); every link when that link is not known. COMMAND_ACK
+        and the mission protocol still go to every link (docs/ardupilot.md)."""
+        if self._asker is None:
+            self._send(msg)
+        else:
+            self._send_on(self._asker, msg)
+
+    @staticmethod
+    def _send_on(t: Transport, msg: Any) -> None:
+        try:
+            t.send(msg)
+        except (OSError, TransportError) as exc:
+            logger.warning("transport %r failed to send %s: %s", t, msg.get_type(), exc)
 
     def text(self, severity: int, text: str) -> None:
         """STATUSTEXT (MAV_SEVERITY_*), at most 50 characters as ArduPilot sends them."""
@@ -281,9 +302,16 @@ class Rover(RoverMotion):
 
     def _change_speed(self, speed: float) -> bool:
         """DO_CHANGE_SPEED (m/s) for the mode it is in, until a mode is entered again (Rover's
-        modes start from the parameters' speed: AR_WPNav::init); False for none in (0, the
-        largest CRUISE_SPEED]."""
-        if not (math.isfinite(speed) and 0 < speed <= self.params.get("CRUISE_SPEED").maximum):
+        modes start from the parameters' speed: AR_WPNav::init). As Rover's
+        ``Mode::set_desired_speed``: only a mode that drives to a destination takes one (AUTO,
+        RTL, SMART_RTL, LOITER; GUIDED once it has a destination, not in the stopped submode it
+        enters with), and only at least AR_WPNAV_SPEED_MIN, with no upper bound
+        (``AR_WPNav::set_speed_max``); False otherwise."""
+        if self.mode == Mode.GUIDED:
+            takes_speed = self.guided_target is not None
+        else:
+            takes_speed = self.mode in (Mode.AUTO, Mode.RTL, Mode.SMART_RTL, Mode.LOITER)
+        if not (takes_speed and math.isfinite(speed) and speed >= MIN_SPEED):
             return False
         self.speed_override = float(speed)
         return True
@@ -455,8 +483,16 @@ class Rover(RoverMotion):
         tc = getattr(msg, "target_component", 0)
         return ts in (0, self.system) and tc in (0, self.component)
 
-    def handle(self, msg: Any, wall: float) -> None:
-        """Process one received MAVLink message (pymavlink object); never raises on bad content."""
+    def handle(self, msg: Any, wall: float, link: Transport | None = None) -> None:
+        """Process one received MAVLink message (pymavlink object) that came on ``link`` (one
+        of :attr:`transports`; None: not known), where its answers go; never raises on bad content."""
+        self._asker = link if link in self.transports else None
+        try:
+            self._handle(msg, wall)
+        finally:
+            self._asker = None
+
+    def _handle(self, msg: Any, wall: float) -> None:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             return
@@ -527,7 +563,11 @@ class Rover(RoverMotion):
                 return
             result = M.MAV_RESULT_UNSUPPORTED
         elif command == M.MAV_CMD_DO_CHANGE_SPEED:
-            result = M.MAV_RESULT_ACCEPTED if self._change_speed(p[1]) else M.MAV_RESULT_FAILED
+            # param1 the speed type: climb and descent speeds (2, 3) and beyond are no rover's
+            if math.isfinite(p[0]) and int(p[0]) in _NO_ROVER_SPEED_TYPES:
+                result = M.MAV_RESULT_DENIED
+            else:
+                result = M.MAV_RESULT_ACCEPTED if self._change_speed(p[1]) else M.MAV_RESULT_FAILED
         elif command in (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             msg_id = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION if command != M.MAV_CMD_REQUEST_MESSAGE else int(p[0]) \
                 if math.isfinite(p[0]) else -1
@@ -535,7 +575,7 @@ class Rover(RoverMotion):
             result = M.MAV_RESULT_ACCEPTED if reply is not None else M.MAV_RESULT_FAILED
             self._ack(msg, command, result)
             if reply is not None:
-                self._send(reply)
+                self._reply(reply)
             return
         elif command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self.streams.set_interval(p[0], p[1])
@@ -544,7 +584,7 @@ class Rover(RoverMotion):
             if name in STREAMABLE:
                 self._ack(msg, command, M.MAV_RESULT_ACCEPTED)
                 interval = self.streams.intervals.get(name, 0)
-                self._send(self._mav.message_interval_encode(int(p[0]), interval if interval > 0 else -1))
+                self._reply(self._mav.message_interval_encode(int(p[0]), interval if interval > 0 else -1))
                 return
             result = M.MAV_RESULT_FAILED
         self._ack(msg, command, result)
@@ -560,40 +600,51 @@ class Rover(RoverMotion):
 
     # parameters
 
-    def _param_value(self, p: Param) -> Any:
-        return param_value_message(self._mav, self.params, p)
+    # parameters, as GCS_Param.cpp: a read or the list is answered on the asking link, a
+    # set with the new value on every link; an unknown name (or a value not finite) gets no
+    # answer at all; a read by name and a set's answer carry param_index -1 (65535)
+
+    def _param_value(self, p: Param, index: int | None = None) -> Any:
+        return param_value_message(self._mav, self.params, p, index)
 
     def _on_param_request_list(self, msg: Any, wall: float) -> None:
         for i in range(len(self.params)):
-            self._send(self._param_value(self.params.at(i)))
+            self._reply(self._param_value(self.params.at(i)))
 
     def _on_param_request_read(self, msg: Any, wall: float) -> None:
-        p = self.params.at(msg.param_index) if msg.param_index >= 0 else self.params.get(param_name(msg.param_id))
+        by_index = msg.param_index >= 0
+        p = self.params.at(msg.param_index) if by_index else self.params.get(param_name(msg.param_id))
         if p is None:
-            self.text(M.MAV_SEVERITY_WARNING, f"Unknown parameter {param_name(msg.param_id) or msg.param_index}")
+            logger.info("PARAM_REQUEST_READ of no parameter (%s): unanswered",
+                        msg.param_index if by_index else param_name(msg.param_id))
             return
-        self._send(self._param_value(p))
+        self._reply(self._param_value(p, None if by_index else -1))
 
     def _on_param_set(self, msg: Any, wall: float) -> None:
         name = param_name(msg.param_id)
         p = self.params.get(name)
-        if p is None:
-            self.text(M.MAV_SEVERITY_WARNING, f"Unknown parameter {name}")
+        if p is None or not math.isfinite(msg.param_value):
+            logger.info("PARAM_SET of %s to %r: no such parameter or not finite, unanswered", name, msg.param_value)
             return
         try:
             self.params.set(name, msg.param_value)
         except InputError as exc:
-            self.text(M.MAV_SEVERITY_WARNING, f"Param {name} rejected")
+            # outside the SITL's range: refused as ArduPilot refuses a write it denies, a text
+            # to all and the unchanged value to the asking link
+            self.text(M.MAV_SEVERITY_WARNING, f"Param write denied ({name})")
             logger.warning("%s", exc)
+            self._reply(self._param_value(p, -1))
+            return
         if name in STREAM_PARAMS:
             self.streams.apply_param(name)
-        self._send(self._param_value(p))  # new value, or the unchanged one when refused
+        self._send(self._param_value(p, -1))
 
     # guided targets
 
     def _on_set_position_target_local_ned(self, msg: Any, wall: float) -> None:
         if self.mode != Mode.GUIDED:
-            self.text(M.MAV_SEVERITY_WARNING, "Target ignored: not in GUIDED")
+            # Rover drops it without a word (GCS_MAVLINK_Rover::handle_set_position_target_local_ned)
+            logger.info("SET_POSITION_TARGET_LOCAL_NED in %s: ignored", self.mode.name)
             return
         if not self.armed:
             self.text(M.MAV_SEVERITY_WARNING, "Target ignored: disarmed")
@@ -621,9 +672,14 @@ class Rover(RoverMotion):
 
     def _guided_goto(self, target: np.ndarray, wall: float) -> bool:
         """Drive to ``target`` (m, LOCAL_NED) in GUIDED and armed, as every GUIDED way of
-        asking does; False (and a STATUSTEXT) when refused."""
-        if self.mode != Mode.GUIDED or not self.armed:
-            self.text(M.MAV_SEVERITY_WARNING, "Target ignored: " + ("not in GUIDED" if self.armed else "disarmed"))
+        asking does; False when refused: outside GUIDED without a word, as Rover; disarmed or
+        out of range with a STATUSTEXT (Rover takes a destination disarmed and drives there
+        once armed; the SITL refuses it)."""
+        if self.mode != Mode.GUIDED:
+            logger.info("guided target in %s: ignored", self.mode.name)
+            return False
+        if not self.armed:
+            self.text(M.MAV_SEVERITY_WARNING, "Target ignored: disarmed")
             return False
         if not np.all(np.isfinite(target)) or float(np.max(np.abs(target))) > MAX_TARGET_M:
             self.text(M.MAV_SEVERITY_WARNING, "Target rejected: out of range")   # outside valid lat/lng
@@ -688,9 +744,9 @@ class Rover(RoverMotion):
         self.mission.on_request(msg, wall)
 
     def _on_file_transfer_protocol(self, msg: Any, wall: float) -> None:
-        self._send(telemetry.ftp_refusal(self._mav, msg))
+        self._reply(telemetry.ftp_refusal(self._mav, msg))
 
     def _on_timesync(self, msg: Any, wall: float) -> None:
         if msg.tc1 == 0:
-            self._send(self._mav.timesync_encode(time.monotonic_ns(), msg.ts1))
+            self._reply(self._mav.timesync_encode(time.monotonic_ns(), msg.ts1))
 

@@ -4,7 +4,10 @@
 With a Zenoh session it carries MAVLink over Zenoh and publishes bearings
 (``<prefix>/<vehicle>/bearing``, cached for late subscribers), camera frames
 (``<prefix>/<vehicle>/camera``), the truth (``<prefix>/sim/truth``) and a liveliness
-token; mavutil devices (``SitlConfig.udp``) add unsigned UDP/TCP links.
+token; mavutil devices (``SitlConfig.udp``) add unsigned UDP/TCP links. Each transport is
+a link of its own, as each serial port or UDP output is an ArduPilot channel: what the rover
+answers on the asking channel (:meth:`robustloc.sim.protocol.Rover.handle`) goes back on the
+transport the request came on.
 
 Clocks: simulated time in integer microseconds. Lockstep: time advances in fixed ticks
 (``tick_us``), as fast as the loop allows, only while the rover has a leg to drive;
@@ -105,9 +108,11 @@ class SitlVehicle:
         """Frames (needs ``config.camera``): the reading the picture shows and the encoded bytes."""
         self.rover.camera_sinks.append(sink)
 
-    def deliver(self, msg: Any) -> None:
-        """Queue a received message for the rover (any thread)."""
-        self._inbox.put(msg)
+    def deliver(self, msg: Any, link: int | None = None) -> None:
+        """Queue a received message for the rover (any thread); ``link``: the index in
+        ``rover.transports`` of the link it came on (its answers go back there, as
+        ArduPilot answers on the asking channel), None: not known (answers on every link)."""
+        self._inbox.put((msg, link))
 
     def state(self) -> RoverState:
         with self._lock:
@@ -137,13 +142,15 @@ class SitlVehicle:
     def _open(self) -> None:
         rover, cfg = self.rover, self.config
         for device in cfg.udp:
-            t = MavutilTransport(device, rover.system, self.deliver, signing=self.signing, component=rover.component)
+            t = MavutilTransport(device, rover.system, self._deliver_from(len(rover.transports)), signing=self.signing,
+                                 component=rover.component)
             self._owned.append(t)
             rover.transports.append(t)
         rover.transports.extend(self._extra_transports)
         if self.session is not None:
-            z = ZenohTransport(self.session, cfg.vehicle, self.deliver, system=rover.system, prefix=cfg.prefix,
-                               signing=self.signing, component=rover.component)
+            z = ZenohTransport(self.session, cfg.vehicle, self._deliver_from(len(rover.transports)),
+                               system=rover.system, prefix=cfg.prefix, signing=self.signing,
+                               component=rover.component)
             self._owned.append(z)
             rover.transports.append(z)
             # cached, so a service that was down (or cut off) when a bearing was taken gets it
@@ -163,6 +170,11 @@ class SitlVehicle:
                 camera_pub = self.session.declare_publisher(keys.camera(cfg.prefix, cfg.vehicle))
                 self._publishers.append(camera_pub)
                 rover.camera_sinks.append(lambda r, payload: camera_pub.put(payload))
+
+    def _deliver_from(self, link: int) -> Callable[[Any], None]:
+        """The inbox of the transport that will be ``rover.transports[link]`` (the loop, which
+        reads it, starts once every transport is in place)."""
+        return lambda msg: self.deliver(msg, link)
 
     def _put_bearing(self, publisher: Any, payload: bytes) -> None:
         if self.bearing_keys is None:
@@ -197,11 +209,11 @@ class SitlVehicle:
                 if not cfg.lockstep:
                     timeout = min(timeout, cfg.tick_us / 1e6)
                 try:
-                    msg = self._inbox.get(timeout=timeout)
+                    msg, link = self._inbox.get(timeout=timeout)
                 except queue.Empty:
                     continue
                 with self._lock:
-                    rover.handle(msg, time.monotonic())
+                    rover.handle(msg, time.monotonic(), self._link(link))
         except Exception as exc:  # surfaced by stop(); the thread must not die silently
             logger.exception("SITL rover loop failed")
             self._error = exc
@@ -211,10 +223,14 @@ class SitlVehicle:
     def _drain(self, wall: float) -> None:
         while True:
             try:
-                msg = self._inbox.get_nowait()
+                msg, link = self._inbox.get_nowait()
             except queue.Empty:
                 return
-            self.rover.handle(msg, wall)
+            self.rover.handle(msg, wall, self._link(link))
+
+    def _link(self, index: int | None) -> Transport | None:
+        transports = self.rover.transports
+        return transports[index] if index is not None and 0 <= index < len(transports) else None
 
     def _close_owned(self) -> None:
         for obj in self._owned + self._publishers:

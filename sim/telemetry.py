@@ -73,11 +73,15 @@ def base_mode(mode: Mode, armed: bool) -> int:
     return base
 
 
-def system_status(armed: bool, failsafe: bool) -> int:
-    """HEARTBEAT.system_status (MAV_STATE_*)."""
+def system_status(mode: Mode, failsafe: bool) -> int:
+    """HEARTBEAT.system_status (MAV_STATE_*) as Rover's ``vehicle_system_status``: CRITICAL
+    while a failsafe is on, CALIBRATING while initialising, STANDBY in HOLD, else ACTIVE
+    (armed or not)."""
     if failsafe:
         return M.MAV_STATE_CRITICAL
-    return M.MAV_STATE_ACTIVE if armed else M.MAV_STATE_STANDBY
+    if mode == Mode.INITIALISING:
+        return M.MAV_STATE_CALIBRATING
+    return M.MAV_STATE_STANDBY if mode == Mode.HOLD else M.MAV_STATE_ACTIVE
 
 
 #: the EKF origin (lat deg, lon deg, alt m AMSL) unless SIM_OPOS_* say otherwise
@@ -112,7 +116,7 @@ def build(mav: Any, name: str, *, time_ms: int, mode: Mode, armed: bool, failsaf
     t = time_ms
     if name == "HEARTBEAT":
         return mav.heartbeat_encode(M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base_mode(mode, armed),
-                                    int(mode), system_status(armed, failsafe))
+                                    int(mode), system_status(mode, failsafe))
     if name == "LOCAL_POSITION_NED":
         return mav.local_position_ned_encode(t, float(belief[0]), float(belief[1]), 0.0,
                                              float(velocity[0]), float(velocity[1]), 0.0)

@@ -58,8 +58,8 @@ not_01 = st.one_of(st.sampled_from((math.nan, math.inf, -math.inf)),
                    st.floats(allow_nan=False, width=32).filter(lambda v: v not in (0.0, 1.0)))
 bad_mode = st.one_of(st.sampled_from((math.nan, math.inf, -math.inf, 1e30, -1.0, 2.0, 13.0, 14.0, 10.0, 16.0)),
                      st.integers(17, 10**6).map(float))
-bad_speed = st.one_of(st.sampled_from((math.nan, math.inf, -math.inf, 0.0)), st.floats(-3e38, 0.0),
-                      st.floats(100.001, 3e38))
+bad_speed = st.one_of(st.sampled_from((math.nan, math.inf, -math.inf, 0.0)), st.floats(-3e38, 0.0),  # below 0.05: Rover
+                      st.floats(0.0, 0.0499))
 bad_mask = st.integers(0, 65535).filter(lambda m: m & 3 or (m & MUST_IGNORE) != MUST_IGNORE)
 
 sitl_spec = st.one_of(

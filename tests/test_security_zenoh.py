@@ -186,8 +186,10 @@ def _open_listening(config_file: str) -> zenoh.Session:
 
 def _run_mission(tmp_path: Path, sim_session: zenoh.Session, service_conf: str, steps: int = 5):
     sim = SitlVehicle(PAPER, SitlConfig(vehicle=1, seed=5, lockstep=True), session=sim_session)
+    # on_complete "none": the rover stays GUIDED with its last destination, where it takes the
+    # DO_CHANGE_SPEED the tests send (Rover refuses one in HOLD: Mode::set_desired_speed)
     config = ServiceConfig(vehicles=(1,), max_steps=steps, journal=str(tmp_path / "journal.db"),
-                           zenoh_config=service_conf)
+                           zenoh_config=service_conf, on_complete="none")
     svc = Service(config).start()   # opens its own session from the example config
     sim.start()
     return svc, sim

@@ -301,17 +301,17 @@ def test_a_plans_speed_is_its_own_rtl_drives_at_rtl_speed_and_a_mode_change_rese
             return gcs.mission_item_int_encode(1, 1, seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command, 0, 1, *params,
                                                round(at[0] * 1e7), round(at[1] * 1e7), 0.0, M.MAV_MISSION_TYPE_MISSION)
 
-        plan = [item(0, M.MAV_CMD_NAV_WAYPOINT, at=wp), item(1, M.MAV_CMD_DO_CHANGE_SPEED, (1, 0.3 * cruise, -1, 0)),
+        plan = [item(0, M.MAV_CMD_NAV_WAYPOINT, at=wp), item(1, M.MAV_CMD_DO_CHANGE_SPEED, (1, 0.6 * cruise, -1, 0)),
                 item(2, M.MAV_CMD_NAV_WAYPOINT, at=wp), item(3, M.MAV_CMD_NAV_RETURN_TO_LAUNCH)]
         _give(rover, gcs, gcs.mission_count_encode(1, 1, len(plan), M.MAV_MISSION_TYPE_MISSION), 1.0)
         for k, msg in enumerate(plan):
             _give(rover, gcs, msg, 1.1 + 0.01 * k)
         assert len(rover.mission.items) == 4
         assert rover.set_mode(AUTO) and rover.arm(True)
-        assert rover.leg.duration_us == pytest.approx(1e6 * out / (0.3 * cruise), rel=0.05)   # the plan's speed
+        assert rover.leg.duration_us == pytest.approx(1e6 * out / (0.6 * cruise), rel=0.05)   # the plan's speed
         return rover
 
-    cruise = Rover(PAPER, seed=1).params["CRUISE_SPEED"]
+    cruise = Rover(PAPER, seed=1).params["CRUISE_SPEED"]   # 0.1 m/s: 0.6 of it is above Rover's least, 0.05
     out = math.dist(PAPER.start, WAYPOINTS[0])
     rover = flying()
     for _ in range(100_000):

@@ -216,6 +216,11 @@ def test_pymavlink_client_full_session(sitl_factory):
     ack = gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     assert ack.result == M.MAV_RESULT_ACCEPTED
     hb = gcs.recv("HEARTBEAT", lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+    # Rover's vehicle_system_status: ACTIVE, armed or not, but in HOLD (STANDBY)
+    assert hb is not None and hb.system_status == M.MAV_STATE_ACTIVE
+    ack = gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD)
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+    hb = gcs.recv("HEARTBEAT", lambda m: m.custom_mode == HOLD)
     assert hb is not None and hb.system_status == M.MAV_STATE_STANDBY
 
 
@@ -248,17 +253,68 @@ def test_unknown_command_is_unsupported_and_known_ones_ack(sitl_factory):
 
 def test_parameters_set_read_and_refuse(sitl_factory):
     v, gcs, *_ = sitl_factory()
+    index = v.rover.params.index("FS_TIMEOUT")
     gcs.send("param_set", 1, 1, b"FS_TIMEOUT", 2.5, M.MAV_PARAM_TYPE_REAL32)
     m = gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_TIMEOUT")
-    assert m.param_value == pytest.approx(2.5) and m.param_index == v.rover.params.index("FS_TIMEOUT")
-    gcs.send("param_request_read", 1, 1, b"", v.rover.params.index("FS_TIMEOUT"))
-    assert gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_TIMEOUT").param_value == pytest.approx(2.5)
-    # out of range: acknowledged with the unchanged value
+    # a set's answer carries param_index -1 (GCS::send_parameter_value), 65535 on the wire
+    assert m.param_value == pytest.approx(2.5) and m.param_index == 65535
+    gcs.send("param_request_read", 1, 1, b"", index)
+    m = gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_TIMEOUT")
+    assert m.param_value == pytest.approx(2.5) and m.param_index == index
+    gcs.send("param_request_read", 1, 1, b"FS_TIMEOUT", -1)   # by name: the index asked, -1
+    assert gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_TIMEOUT").param_index == 65535
+    # out of the SITL's range: refused with the unchanged value
     gcs.send("param_set", 1, 1, b"FS_ACTION", 42.0, M.MAV_PARAM_TYPE_INT8)
     m = gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_ACTION")
     assert m.param_value == 2.0 and m.param_type == M.MAV_PARAM_TYPE_INT8
-    gcs.send("param_set", 1, 1, b"NO_SUCH_PARAM", 1.0, M.MAV_PARAM_TYPE_REAL32)
-    assert gcs.recv("STATUSTEXT", lambda m: "NO_SUCH_PARAM" in m.text) is not None
+    assert gcs.recv("STATUSTEXT", lambda m: "Param write denied (FS_ACTION)" in m.text, since=0) is not None
+    # no such name, or no finite value: no answer at all, as GCS_MAVLINK::handle_param_set and
+    # param_io_timer (AP_Param::find fails: return); the read after it is answered, so it was taken
+    start = gcs.mark()
+    with gcs.lock:
+        gcs.conn.mav.param_set_send(1, 1, b"NO_SUCH_PARAM", 1.0, M.MAV_PARAM_TYPE_REAL32)
+        gcs.conn.mav.param_request_read_send(1, 1, b"NO_SUCH_PARAM", -1)
+        gcs.conn.mav.param_set_send(1, 1, b"FS_TIMEOUT", float("nan"), M.MAV_PARAM_TYPE_REAL32)
+        gcs.conn.mav.param_request_read_send(1, 1, b"", index)
+    m = gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_TIMEOUT", since=start)
+    assert m is not None and m.param_value == pytest.approx(2.5)
+    assert gcs.recv(("PARAM_VALUE", "STATUSTEXT"), lambda m: getattr(m, "param_id", "") == "NO_SUCH_PARAM"
+                    or "PARAM" in getattr(m, "text", ""), timeout=0.5, since=start) is None
+
+
+def test_parameters_answer_the_asking_link_and_a_set_every_link():
+    """Two stations on two links of the rover (two ArduPilot channels): a read or the list
+    is answered on the asking link only (GCS_Param.cpp: the reply's ``chan``), a set's new
+    value goes to every link (GCS::send_parameter_value: all active channels)."""
+    ports = [free_udp_port(), free_udp_port()]
+    v = SitlVehicle(PAPER, SitlConfig(seed=7, udp=tuple(f"udpin:127.0.0.1:{p}" for p in ports)))
+    v.start()
+    a, b = Gcs(f"udpout:127.0.0.1:{ports[0]}"), Gcs(f"udpout:127.0.0.1:{ports[1]}", sysid=254)
+    try:
+        for gcs in (a, b):
+            assert gcs.recv("HEARTBEAT", lambda m: m.get_srcSystem() == 1, timeout=5, since=0) is not None
+        index = v.rover.params.index("FS_ACTION")
+        b.mark()
+        a.send("param_request_read", 1, 1, b"FS_ACTION", -1)
+        assert a.recv("PARAM_VALUE", lambda m: m.param_id == "FS_ACTION") is not None
+        a.send("param_request_list", 1, 1)
+        assert a.recv("PARAM_VALUE", lambda m: m.param_index == len(v.rover.params) - 1) is not None
+        # b's own read, sent after a's were answered, is the first PARAM_VALUE b hears
+        mark_b = b.cursor
+        b.send("param_request_read", 1, 1, b"", index)
+        first = b.recv("PARAM_VALUE", since=mark_b)
+        assert first is not None and first.param_id == "FS_ACTION" and first.param_index == index
+        # a set from b: its new value on both links
+        a.mark()
+        b.send("param_set", 1, 1, b"FS_ACTION", 1.0, M.MAV_PARAM_TYPE_INT8)
+        for gcs in (a, b):
+            m = gcs.recv("PARAM_VALUE", lambda m: m.param_id == "FS_ACTION")
+            assert m is not None and m.param_value == 1.0
+        assert v.rover.params["FS_ACTION"] == 1.0
+    finally:
+        a.close()
+        b.close()
+        v.stop()
 
 
 def _no_motion(gcs: Gcs, v: SitlVehicle, reason: str) -> None:
@@ -601,3 +657,57 @@ def test_the_destination_is_reported_as_rover_does_only_while_the_mode_has_one(s
     home = gcs.recv("POSITION_TARGET_GLOBAL_INT", reported, timeout=3)
     hx, hy = geodetic_to_local(home.lat_int * 1e-7, home.lon_int * 1e-7, v.rover.origin[0], v.rover.origin[1])
     assert math.hypot(hx - v.rover.home[0], hy - v.rover.home[1]) < 0.012
+
+
+def test_core_change_speed_is_taken_as_rovers_modes_take_it():
+    """MAV_CMD_DO_CHANGE_SPEED as Rover answers it (GCS_MAVLINK_Rover, Mode::set_desired_speed,
+    AR_WPNav::set_speed_max): DENIED for a climb or descent speed; FAILED in a mode without a
+    destination (MANUAL, HOLD; GUIDED before its first one, the stopped submode it enters
+    with) and below 0.05 m/s (0 too); ACCEPTED above the cruise speed, and the next leg runs
+    at it; a mode change drops it."""
+    rover = Rover(PAPER, seed=1)
+    rec = Recorder()
+    rover.transports.append(rec)
+    rover.start(0.0)
+
+    def speed(value: float, kind: float = 1.0) -> int:
+        rover.handle(_gcs_msg("command_long", 1, 1, M.MAV_CMD_DO_CHANGE_SPEED, 0, kind, value, -1, 0, 0, 0, 0), 0.0)
+        return [a for a in rec.of("COMMAND_ACK") if a.command == M.MAV_CMD_DO_CHANGE_SPEED][-1].result
+
+    cruise = rover.params["CRUISE_SPEED"]
+    assert speed(0.5) == M.MAV_RESULT_FAILED                 # MANUAL
+    rover.set_mode(HOLD)
+    assert speed(0.5) == M.MAV_RESULT_FAILED
+    assert rover.set_mode(GUIDED) and rover.arm(True)
+    assert speed(0.5) == M.MAV_RESULT_FAILED                 # GUIDED with no destination yet
+    rover.handle(_gcs_msg("set_position_target_local_ned", 0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3580,
+                          0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0.0)   # where it stands: a destination
+    assert speed(0.5, kind=2.0) == M.MAV_RESULT_DENIED       # a climb speed
+    assert speed(0.0) == M.MAV_RESULT_FAILED and speed(0.04) == M.MAV_RESULT_FAILED
+    assert speed(float("nan")) == M.MAV_RESULT_FAILED and rover.speed_override is None
+    assert speed(3 * cruise) == M.MAV_RESULT_ACCEPTED and rover.speed_override == pytest.approx(3 * cruise)
+    rover.handle(_gcs_msg("set_position_target_local_ned", 0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3580,
+                          0.03, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0.0)
+    assert rover.leg.duration_us == pytest.approx(1e6 * 0.03 / (3 * cruise), rel=0.05)
+    assert rover.set_mode(HOLD) and rover.speed_override is None
+
+
+def test_core_heartbeat_system_status_is_rovers():
+    """HEARTBEAT.system_status as Rover's vehicle_system_status: ACTIVE armed or not, STANDBY
+    in HOLD, CRITICAL while its GCS failsafe is on."""
+    rover = Rover(PAPER, seed=1, params={"FS_GCS_ENABLE": 1, "FS_TIMEOUT": 1.0})
+    rec = Recorder()
+    rover.transports.append(rec)
+    rover.start(0.0)
+    status = lambda: rec.of("HEARTBEAT")[-1].system_status   # noqa: E731
+    rover.set_mode(GUIDED)
+    assert status() == M.MAV_STATE_ACTIVE
+    rover.arm(True)
+    assert status() == M.MAV_STATE_ACTIVE
+    rover.set_mode(HOLD)
+    assert status() == M.MAV_STATE_STANDBY
+    rover.set_mode(GUIDED)
+    rover.handle(_gcs_msg("heartbeat", M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0), 0.0)
+    rover.service(5.0)    # no heartbeat of its GCS for 5 s: the failsafe's HOLD
+    assert rover.failsafe_triggered and rover.mode == HOLD
+    assert status() == M.MAV_STATE_CRITICAL
