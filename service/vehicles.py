@@ -1528,7 +1528,11 @@ class VehicleControl:
             o is vs or o.phase == Phase.OUT for o in self.vehicles.values())
 
         def out() -> None:
-            log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, newest)
+            # the one line an operator reads of it: what it means and what to do, which a
+            # pause's line said just before (its boot's heartbeat) would otherwise contradict
+            log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s; out of the mission%s, never "
+                        "commanded again (a resume is refused): start serve on a new --journal to drive it",
+                        vs.vehicle, t, newest, " (every vehicle rebooted: the mission stopped)" if stops else "")
             self.counters["vehicle.rebooted"] += 1
             vs.phase, vs.journaled_link = Phase.OUT, "rebooted"
             vs.link, vs.target, vs.arrival_time = Link.REBOOTED, None, None
