@@ -51,6 +51,9 @@ _IGNORE_X, _IGNORE_Y, _IGNORE_Z = 1, 2, 4
 _MUST_IGNORE = 8 | 16 | 32 | 64 | 128 | 256 | 1024 | 2048
 _SUPPORTED_FRAMES = (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED, M.MAV_FRAME_BODY_NED,
                      M.MAV_FRAME_BODY_OFFSET_NED)
+#: s wall a reboot keeps the autopilot silent (a real one sends nothing while it boots:
+#: seconds on hardware, the process restart under ArduPilot's SITL)
+BOOT_SECONDS = 2.0
 #: m/s, the least speed DO_CHANGE_SPEED sets (AR_WPNav's AR_WPNAV_SPEED_MIN)
 MIN_SPEED = 0.05
 #: DO_CHANGE_SPEED speed types Rover denies: climb, descent (SPEED_TYPE_CLIMB_SPEED, _DESCENT_SPEED, _ENUM_END)
@@ -108,6 +111,8 @@ class Rover(RoverMotion):
         # Unix time (us) at sim time 0: the GPS clock SYSTEM_TIME reports (realtime: the wall's)
         self.unix_at_zero_us = int(time.time() * 1e6)
         self.reboots = 0
+        #: wall s until which a reboot keeps it silent and deaf; None: running
+        self.booting_until: float | None = None
         self.mode = self._initial_mode()
         self.armed = False
         self.home = self.scenario.start_array.copy()
@@ -167,10 +172,11 @@ class Rover(RoverMotion):
 
     def reboot(self, wall: float) -> None:
         """What ArduPilot does on MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (param1 = 1): the
-        vehicle stops where it is, the boot clock restarts from 0, and it comes back
-        disarmed in INITIAL_MODE with its stream rates from the parameters (GCS-set message
-        intervals are gone). The local frame keeps its origin (the SITL's EKF origin is the
-        fixed home, as with a GPS origin that is the same after the reboot)."""
+        vehicle stops where it is, says nothing and hears nothing for BOOT_SECONDS s of the
+        wall, then comes back (:meth:`start`), its boot clock from 0, disarmed in
+        INITIAL_MODE with its stream rates from the parameters (GCS-set message intervals are
+        gone). The local frame keeps its origin (the SITL's EKF origin is the fixed home, as
+        with a GPS origin that is the same after the reboot)."""
         self.text(M.MAV_SEVERITY_INFO, "Rebooting")
         self._stop(report=False)
         self.armed = False
@@ -191,7 +197,7 @@ class Rover(RoverMotion):
         self.streams.reset()
         self._last_stationary_bearing = None
         self._truth("reboot")
-        self.start(wall)
+        self.booting_until = wall + BOOT_SECONDS
 
     def _initial_mode(self) -> Mode:
         """INITIAL_MODE, or MANUAL when it names no Rover mode."""
@@ -233,7 +239,16 @@ class Rover(RoverMotion):
             self._arrived(wall)
 
     def service(self, wall: float) -> None:
-        """Periodic work: failsafe, stationary bearings, telemetry streams."""
+        """Periodic work: failsafe, stationary bearings, telemetry streams; while a reboot
+        boots, nothing, then the start."""
+        if self.booting_until is not None:
+            if wall < self.booting_until:
+                return
+            # its clock from 0 as it speaks again (a real autopilot's first message comes a
+            # boot time into its clock: the same but for a vehicle up less than that before)
+            self.booting_until, self.boot_us = None, self.time_us
+            self.start(wall)
+            return
         self._failsafe_check(wall)
         rate = self.params["SIM_BRG_RATE"]
         if rate > 0 and self.leg is None:
@@ -252,6 +267,8 @@ class Rover(RoverMotion):
     def next_wall_deadline(self, wall: float) -> float:
         """Wall time (s) by which :meth:`service` should run again."""
         deadlines = [wall + 0.1]  # failsafe checked at 10 Hz, like Rover
+        if self.booting_until is not None:
+            return min(deadlines[0], self.booting_until)
         deadlines.extend(self.streams.wall_deadlines())
         rate = self.params["SIM_BRG_RATE"]
         if rate > 0 and self._last_stationary_bearing is not None:
@@ -329,7 +346,8 @@ class Rover(RoverMotion):
 
     def _arrived(self, wall: float) -> None:
         """What the autopilot says when a leg has been finished: the pose, then the bearing
-        taken at that pose with the same timestamp, then "Reached destination"."""
+        taken at that pose with the same timestamp, then MISSION_ITEM_REACHED (in GUIDED seq
+        0 and no STATUSTEXT, as Rover's ModeGuided::update; in AUTO "Reached waypoint #n")."""
         self._last_stationary_bearing = (self.time_us, wall)
         self._send_position()
         self.streams.emitted("LOCAL_POSITION_NED", self.time_us, wall)
@@ -340,7 +358,6 @@ class Rover(RoverMotion):
             self.mission_seq += 1
             self._fly_plan(wall)
             return
-        self.text(M.MAV_SEVERITY_INFO, "Reached destination")
         self._send(self._mav.mission_item_reached_encode(0))
 
     def _home_geodetic(self) -> tuple[float, float, float]:
@@ -426,7 +443,8 @@ class Rover(RoverMotion):
         self.speed_override = None   # each of Rover's modes starts from the parameters' speed
         if mode in (Mode.RTL, Mode.SMART_RTL):  # SMART_RTL has no recorded path here: straight home like RTL
             self._start_leg(self.home.copy(), LegKind.RTL)
-        self.text(M.MAV_SEVERITY_INFO, f"Mode {name}" + ("" if reason == "GCS" else f" ({reason})"))
+        # Rover says no word of a mode change it makes (Rover::set_mode): the heartbeat tells
+        logger.info("mode %s%s", name, "" if reason == "GCS" else f" ({reason})")
         self._send(self._build("HEARTBEAT"))
         if mode == Mode.AUTO:
             # a new plan, or one flown to its end, starts at its first item (ArduPilot's resume)
@@ -493,6 +511,8 @@ class Rover(RoverMotion):
             self._asker = None
 
     def _handle(self, msg: Any, wall: float) -> None:
+        if self.booting_until is not None:
+            return   # booting: no autopilot to hear it yet
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             return

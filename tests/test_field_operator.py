@@ -20,6 +20,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -190,6 +191,46 @@ def test_a_takeover_and_its_hand_back_are_each_one_line_on_serves_stderr(tmp_pat
         assert line.split("waiting for the heartbeat of vehicle 1 on robustloc/1/mavlink/out")[1].startswith(
             " (vehicle 1 lost: its last heartbeat "), line
         assert wait_until(lambda: _vehicle(s).get("link") not in (None, "lost"), 60), _vehicle(s)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed in this environment")
+def test_a_reboot_from_the_station_is_said_once_as_a_reboot_with_what_it_means(tmp_path):
+    """MAVProxy's ``reboot`` mid-mission: the rover is silent while it boots, then back in
+    MANUAL, disarmed, on a new clock. Serve's stderr says it once, as a reboot that took the
+    vehicle out (and, its only vehicle, stopped the mission), and how to drive it again; no
+    line before it calls the boot's MANUAL an operator's pause whose resume would be refused.
+    Seen in an operator's session (2026-12-18): the SITL came back at once, its boot heartbeat
+    read as an operator's, "... until `robustloc client mission resume --vehicle 1`", then the
+    resume refused."""
+    sim_port, port, gcs_port = free_port(), free_port(), free_port("udp")
+    with _procs(tmp_path) as procs, zenoh.open(zenoh_config(connect=(f"tcp/127.0.0.1:{port}",))) as s:
+        _sim(procs, sim_port, "--udp", f"udpout:127.0.0.1:{gcs_port}")
+        started = time.monotonic()
+        gcs = procs.start([sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{gcs_port}",
+                           f"--state-basedir={tmp_path}", "--default-modules=mode,arm,cmdlong,misc"],
+                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        out = Lines(gcs.stdout)
+        assert out.wait_for("Detected vehicle", 30), "\n".join(out.lines[-20:])
+        serve, err = procs.serve(sim_port, port, "--journal", "field.db")
+        wait_service_reachable(s, timeout=60)
+        # up a while (its clock well past the boot's, as in the field): the samples of its new
+        # clock stay behind the newest long enough (REBOOT_CONFIRM) to read as the reboot
+        assert wait_until(lambda: query_json(s, MISSION)["mission"]["steps"].get("1", 0) >= 3, 60)
+        time.sleep(max(0.0, started + 8.0 - time.monotonic()))   # a realtime rover's clock is the wall's
+        gcs.stdin.write("reboot\n")
+        gcs.stdin.flush()
+        assert err.wait_for("vehicle 1 rebooted: ", 30), err.lines
+        line = next(x for x in err.lines if "vehicle 1 rebooted: " in x)
+        assert "WARNING" in line and "out of the mission (every vehicle rebooted: the mission stopped)" in line, line
+        assert "a resume is refused" in line and "new --journal" in line, line
+        assert not any("paused by its operator" in x for x in err.lines), err.lines
+        assert wait_until(lambda: _health(s).get("vehicles_rebooted") == [1], 10), _health(s)
+        health = _health(s)
+        assert health["mission"] == "stopped" and health["vehicles_paused_by_operator"] == [], health
+        resume = subprocess.run(ROBUSTLOC + ["client", "--zenoh-connect", f"tcp/127.0.0.1:{port}", "mission",
+                                             "resume", "--vehicle", "1"], capture_output=True, text=True, timeout=60)
+        assert resume.returncode == 1 and "rebooted and is out of the mission" in resume.stderr, resume.stderr
 
 
 @pytest.mark.slow

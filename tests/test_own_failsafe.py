@@ -23,7 +23,7 @@ LEFT = "left GUIDED/armed (mode 4, armed True) without a command of the service 
     ("GCS Failsafe", True), ("GCS Failsafe Cleared", True), ("  GCS Failsafe\x00", True),
     ("Throttle Failsafe", False), ("Throttle Failsafe Cleared", False), ("EKF Failsafe", False),
     ("GCS Failsafe?", None), ("Failsafe - Continuing Auto Mode", None), ("PreArm: Throttle below failsafe", None),
-    ("Mode HOLD (failsafe)", None),   # the SITL's word of a mode change (Rover says none): no failsafe event
+    ("Mode HOLD (failsafe)", None),   # words of a mode change (Rover says none): no failsafe event
     ("Throttle armed", None), ("ArduRover V4.5.7", None), ("", None),
 ])
 def test_which_words_are_a_gcs_failsafes(text, said):

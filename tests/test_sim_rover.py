@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from robustloc.errors import ConfigError, InputError
 from robustloc.sim.ardupilot import GUIDED, HOLD, POSITION_ONLY_MASK
 from robustloc.sim.params import default_params
-from robustloc.sim.protocol import Rover
+from robustloc.sim.protocol import BOOT_SECONDS, Rover
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
@@ -540,7 +540,13 @@ def test_core_reboot_restarts_the_boot_clock_disarmed_in_initial_mode_where_it_s
     assert rover.mode == int(rover.params["INITIAL_MODE"])
     assert rover.time_ms == 0 and np.array_equal(rover.belief, where)
     rover.advance(500_000, 0.0)
+    sent = len(rec.msgs)
+    rover.handle(_gcs_msg("command_long", 1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0), 0.6)
     rover.service(0.6)
+    assert len(rec.msgs) == sent        # booting: silent, and deaf to the request
+    rover.service(BOOT_SECONDS + 0.1)   # booted: its banner, heartbeat and telemetry
+    assert [m.get_type() for m in rec.msgs[sent:]].count("HEARTBEAT") == 1
+    assert not [a for a in rec.of("COMMAND_ACK") if a.command == M.MAV_CMD_REQUEST_MESSAGE]
     pos = rec.of("LOCAL_POSITION_NED")[-1]
     assert pos.time_boot_ms <= 500 < before_ms                  # the clock went back
     assert (pos.x, pos.y) == pytest.approx((where[0], where[1]), abs=1e-6)   # the same frame
@@ -604,7 +610,7 @@ def test_tcp_transport_and_sink_failures_do_not_stop_the_rover():
             assert good.get(timeout=3).seq == 0   # the arming look
             gcs.target(0.0, 0.01)
             assert good.get(timeout=3).seq == 1
-            assert gcs.recv("STATUSTEXT", lambda m: "Reached destination" in m.text) is not None
+            assert gcs.recv("MISSION_ITEM_REACHED", lambda m: m.seq == 0) is not None
             assert v.rover.sink_errors == 2 and v.state().legs_completed == 1
         finally:
             gcs.close()
