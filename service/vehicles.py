@@ -1247,7 +1247,7 @@ class VehicleControl:
             # rebooted ArduPilot is at its SRn_ rates again
             vs.rates_afresh()
             self.counters["vehicle.telemetry_rate_recheck"] += 1
-        vs.hb_wall, vs.hb_heard = now, arrived
+        heard_before, vs.hb_wall, vs.hb_heard = vs.hb_heard, now, arrived
         if vs.origin_wall is None:
             vs.origin_wall = now
         # the first heartbeat after a restart of ours is judged against what the journal says
@@ -1342,7 +1342,8 @@ class VehicleControl:
                 # into GUIDED from another mode (a ground station's "guided") is no leaving of it
                 entered = vs.mode == GUIDED and before is not None and before[0] != GUIDED
                 reason = (f"{'entered GUIDED' if entered else 'left GUIDED/armed'} (mode {vs.mode}, armed "
-                          f"{vs.armed}) without a command of the service" + where)
+                          f"{vs.armed}) without a command of the service" + where
+                          + ("" if back else self._failsafe_note(vs, heard_before, arrived)))
                 if auto and said is None and vs.failsafe_wait is None:
                     # Rover says "GCS Failsafe Cleared" once the service's heartbeat reaches it
                     # again (its "GCS Failsafe" went out while the link was down): nothing is
@@ -1452,6 +1453,26 @@ class VehicleControl:
             arrival = t if vs.plan_time is None else min(t, vs.plan_time + 1e-3)
             vs.phase, vs.arrival_time, vs.arrival_wall = Phase.AWAITING_BEARING, arrival, now
             vs.plan_time = None
+
+    def _failsafe_note(self, vs: VehicleState, heard_before: float | None, arrived: float) -> str:
+        """What the vehicle said of a failsafe since its previous heartbeat (arrived at
+        ``heard_before``; None: none) and at most ``heartbeat_timeout`` s before the heartbeat
+        (arrived at ``arrived``, clock s) that shows a change the service did not make: Rover
+        says "GCS Failsafe" (or "Throttle Failsafe", ...) and takes the failsafe's action, whose
+        heartbeat goes out at once (Rover::set_mode), so the change is most likely that
+        failsafe's (a station's link lost: no heartbeat of its SYSID_MYGCS), not a person's
+        command; "" when it said none. Its "... Cleared" changes no mode and is none."""
+        since = arrived - self.config.heartbeat_timeout if heard_before is None else \
+            max(heard_before, arrived - self.config.heartbeat_timeout)
+        text = vs.status_text.strip()
+        if vs.gcs_failsafe_said is not None and since <= vs.gcs_failsafe_said <= arrived \
+                and failsafe_words(text) and not text.endswith("Cleared"):
+            return (f': just before, it said "{text}": its GCS failsafe\'s action, most likely (no heartbeat of '
+                    "its SYSID_MYGCS for FS_TIMEOUT s)")
+        if vs.other_failsafe_said is not None and since <= vs.other_failsafe_said[1] <= arrived \
+                and not vs.other_failsafe_said[0].endswith("Cleared"):
+            return f': just before, it said "{vs.other_failsafe_said[0]}": that failsafe\'s action, most likely'
+        return ""
 
     def _judge_boot_like(self, vs: VehicleState, now: float | None = None) -> None:
         """Judge a change that looked like a boot (:attr:`VehicleState.boot_like`): with

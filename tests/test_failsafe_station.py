@@ -27,7 +27,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from conftest import free_port, open_zenoh_pair, station_command, wait_until
+from conftest import free_port, open_zenoh_pair, query_json, station_command, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.autopilot import GUIDED, HOLD, RTL
 from robustloc.bridges.router import UdpRouter
@@ -288,4 +288,40 @@ def test_a_mode_its_fs_action_does_not_enter_was_a_humans_during_the_outage(tmp_
             _paused_with(rig, svc, "RTL (11) is not what its FS_ACTION 2 enters: changed by a human")
             assert vs.gcs_failsafe_said is not None
     finally:
+        rig.close()
+
+
+def test_a_hold_of_the_rovers_failsafe_for_the_stations_link_says_so(tmp_path):
+    """The station's link goes (MAVProxy closed, ``set heartbeat 0``) while the service drives:
+    the rover says "GCS Failsafe" and holds (SYSID_MYGCS 255, FS_ACTION Hold). Paused by its
+    operator, as any change the service did not make, but the reason says what the vehicle
+    said just before: serve's line blamed a person's command that nobody gave. A station's
+    own ``mode HOLD`` after the hand-back carries no such words."""
+    params = (("FS_GCS_ENABLE", 1), ("SYSID_MYGCS", 255), ("FS_TIMEOUT", 1.5), ("FS_ACTION", 2))
+    rig = FadeRig(tmp_path, params)
+    beat = StationHeartbeat(rig.station)
+    try:
+        with rig.bridge, Service(rig.config, session=rig.pair.a) as svc:
+            rig.sitl.start()
+            assert rig.station.wait_heartbeat(timeout=10)   # (its link's address, for the station's heartbeat)
+            assert wait_until(lambda: rig.sitl.rover.gcs_last_seen is not None, 10)
+            vs = svc.core.vehicles[1]
+            assert wait_until(lambda: vs.steps >= 2, 60), vs
+            beat.beating.clear()
+            assert wait_until(lambda: vs.control == "paused-by-operator", 10), (vs.control, rig.sitl.state())
+            assert rig.sitl.state().failsafe and rig.sitl.state().mode == HOLD
+            assert vs.control_reason == ('left GUIDED/armed (mode 4, armed True) without a command of the service: '
+                                         'just before, it said "GCS Failsafe": its GCS failsafe\'s action, most '
+                                         'likely (no heartbeat of its SYSID_MYGCS for FS_TIMEOUT s)'), vs.control_reason
+            beat.beating.set()   # the station is back: "GCS Failsafe Cleared", the HOLD stays
+            assert wait_until(lambda: not rig.sitl.state().failsafe, 10)
+            reply = query_json(rig.pair.b, keys.service_queryable("robustloc", "mission"),
+                               {"command": "resume", "vehicle": 1})
+            assert reply["ok"] is not False, reply
+            assert wait_until(lambda: vs.control == "service" and vs.link == "ready", 20), (vs.control, vs.link)
+            station_command(rig.station, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD)
+            assert wait_until(lambda: vs.control == "paused-by-operator", 10), vs.control
+            assert "Failsafe" not in vs.control_reason, vs.control_reason
+    finally:
+        beat.close()
         rig.close()
