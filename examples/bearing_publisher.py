@@ -6,6 +6,9 @@
 
 The session is robustloc's own (:func:`robustloc.bridges.zenoh_session.open_session`): peer
 mode, multicast scouting off, no listener, connected to each ``--connect`` and nothing else.
+Bearings go out on robustloc's bearing publisher
+(:func:`robustloc.bridges.zenoh_session.declare_bearing_publisher`), which keeps the last of
+them for a service that was down when they were taken; a sensor of your own uses it too.
 Zenoh peers do not route for each other, so a stand-in below that reads another process's
 samples connects to that process too (it listens: ``--zenoh-listen``), not only to the service.
 
@@ -44,7 +47,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing
-from robustloc.bridges.zenoh_session import ZenohSettings, open_session
+from robustloc.bridges.zenoh_session import ZenohSettings, declare_bearing_publisher, open_session
 from robustloc.errors import RobustlocError
 
 
@@ -79,7 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     except RobustlocError as exc:   # a bad locator, a port Zenoh cannot reach: one line
         print(f"bearing_publisher: error: {exc}", file=sys.stderr)
         return 1
-    pub = s.declare_publisher(keys.bearing(args.prefix, args.vehicle))
+    # robustloc's bearing publisher: it keeps its last bearings, so a service that was down
+    # (restarted mid-step) or cut off gets back those taken meanwhile, and counts any it missed
+    pub = declare_bearing_publisher(s, keys.bearing(args.prefix, args.vehicle))
     sent = [0]
     done = threading.Event()
     rng = random.Random()
