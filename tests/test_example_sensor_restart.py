@@ -12,30 +12,23 @@ refused when the rover moved in the telemetry the restart missed: its pose is no
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import threading
-from pathlib import Path
 
 import pytest
 
-from conftest import free_port, open_zenoh_pair, wait_until
+from conftest import open_zenoh_pair, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
-from robustloc.sim.scenarios import PRESETS
-
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "bearing_publisher.py"
-PAPER = PRESETS["paper-2016"]
+from test_timebase import sim_and_example_sensor
 
 
 @pytest.mark.slow
-def test_a_look_the_example_takes_while_the_service_restarts_completes_its_step(tmp_path):
+def test_a_look_the_example_takes_while_the_service_restarts_reaches_the_restarted_service(tmp_path):
     steps = 6
     pair = open_zenoh_pair()
-    sim_endpoint = f"tcp/127.0.0.1:{free_port()}"
     # on_complete "none": the service's stop leaves the rover driving its step to the end
     config = ServiceConfig(vehicles=(1,), max_steps=steps, candidates=36, journal=str(tmp_path / "j.db"),
                            on_complete="none")
@@ -55,39 +48,27 @@ def test_a_look_the_example_takes_while_the_service_restarts_completes_its_step(
 
     subs = [pair.a.declare_subscriber(keys.bearing("robustloc", 1), on_bearing),
             pair.a.declare_subscriber(keys.sim_truth("robustloc"), on_truth)]
-    sim = subprocess.Popen([sys.executable, "-m", "robustloc", "sim", "--no-goniometer", "--realtime", "--seed", "5",
-                            "--zenoh-listen", sim_endpoint, "--zenoh-connect", pair.endpoint],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    sensor = None
     try:
-        assert wait_until(lambda: len(list(pair.a.info.peers_zid())) >= 2, 60), "the simulator did not connect"
-        sensor = subprocess.Popen([sys.executable, str(EXAMPLE), "--connect", pair.endpoint, "--connect", sim_endpoint,
-                                   "--from-sim-truth", "--sigma", str(PAPER.bearing_std)],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        assert wait_until(lambda: len(list(pair.a.info.peers_zid())) >= 3, 60), "the sensor did not connect"
-        with Service(config, session=pair.a) as svc:
-            vs = svc.core.vehicles[1]
-            # stopped while the rover drives a step: its arrival, and the look there, come after
-            assert wait_until(lambda: vs.steps >= 2 and vs.phase == "moving", 60, interval=0.001), vs.phase
+        with sim_and_example_sensor(pair):
+            with Service(config, session=pair.a) as svc:
+                vs = svc.core.vehicles[1]
+                # stopped while the rover drives a step: its arrival, and the look there, come after
+                assert wait_until(lambda: vs.steps >= 2 and vs.phase == "moving", 60, interval=0.001), vs.phase
+                with lock:
+                    before = (len(arrivals), len(seen))
+            # the service is down: the rover arrives and the example looks
+            assert wait_until(lambda: len(arrivals) > before[0] and len(seen) > before[1], 30), (arrivals, seen)
+            with Journal(config.journal) as j:
+                journaled = {e.payload["seq"] for e in j.events(("bearing",))}
             with lock:
-                before = (len(arrivals), len(seen))
-        # the service is down: the rover arrives and the example looks
-        assert wait_until(lambda: len(arrivals) > before[0] and len(seen) > before[1], 30), (arrivals, seen)
-        with Journal(config.journal) as j:
-            journaled = {e.payload["seq"] for e in j.events(("bearing",))}
-        with lock:
-            missed = sorted(set(seen) - journaled)
-        assert missed, "every look was taken before the service stopped: nothing to recover"
-        with Service(config, session=pair.a) as svc:
-            assert svc.wait(timeout=90), "mission did not complete"
-            refused = [r.reason for r in svc.core.rejections if r.key == "bearing"]
+                missed = sorted(set(seen) - journaled)
+            assert missed, "every look was taken before the service stopped: nothing to recover"
+            with Service(config, session=pair.a) as svc:
+                assert svc.wait(timeout=90), "mission did not complete"
+                refused = [r.reason for r in svc.core.rejections if r.key == "bearing"]
     finally:
         for sub in subs:
             sub.undeclare()
-        for p in (sensor, sim):
-            if p is not None and p.poll() is None:
-                p.terminate()
-                p.wait(timeout=20)
         pair.b.close()
         pair.a.close()
     with Journal(config.journal) as j:

@@ -66,6 +66,31 @@ def test_an_external_unix_stamped_sensor_completes_a_mission(tmp_path):
     assert [b["pose_index"] for b in bearings] == list(range(steps + 1))
 
 
+@contextlib.contextmanager
+def sim_and_example_sensor(pair, *sensor_args: str):
+    """`robustloc sim --no-goniometer` (a process, listening as well as connected to
+    ``pair.a``'s endpoint) and `bearing_publisher.py --from-sim-truth` connected to both, each
+    started once the one before is connected (else the truth of the arming look may go by);
+    yields the sensor's process; both ended at the exit."""
+    sim_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sim = subprocess.Popen([sys.executable, "-m", "robustloc", "sim", "--no-goniometer", "--realtime", "--seed", "5",
+                            "--zenoh-listen", sim_endpoint, "--zenoh-connect", pair.endpoint],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    sensor = None
+    try:
+        assert wait_until(lambda: len(list(pair.a.info.peers_zid())) >= 2, 60), "the simulator did not connect"
+        sensor = subprocess.Popen([sys.executable, str(EXAMPLE), "--connect", pair.endpoint, "--connect", sim_endpoint,
+                                   "--from-sim-truth", "--sigma", str(PAPER.bearing_std), *sensor_args],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        assert wait_until(lambda: len(list(pair.a.info.peers_zid())) >= 3, 60), "the sensor did not connect"
+        yield sensor
+    finally:
+        for p in (sensor, sim):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                p.wait(timeout=20)
+
+
 @pytest.mark.slow
 def test_the_example_sensor_against_robustloc_sim_is_the_only_sensor(tmp_path):
     """As the example's docstring runs it: `robustloc sim --no-goniometer` (a process, listening
@@ -73,28 +98,13 @@ def test_the_example_sensor_against_robustloc_sim_is_the_only_sensor(tmp_path):
     to both: every bearing journaled is the example's, one a look."""
     steps = 4
     pair = open_zenoh_pair()
-    sim_endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = ServiceConfig(vehicles=(1,), max_steps=steps, candidates=72, journal=str(tmp_path / "j.db"))
-    sim = subprocess.Popen([sys.executable, "-m", "robustloc", "sim", "--no-goniometer", "--realtime", "--seed", "5",
-                            "--zenoh-listen", sim_endpoint, "--zenoh-connect", pair.endpoint],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    sensor = None
     try:
-        # the sensor starts once the simulator listens, and the service once the sensor is
-        # connected (b, the simulator, the sensor): else the truth of the arming look may go by
-        assert wait_until(lambda: len(list(pair.a.info.peers_zid())) >= 2, 60), "the simulator did not connect"
-        sensor = subprocess.Popen([sys.executable, str(EXAMPLE), "--connect", pair.endpoint, "--connect", sim_endpoint,
-                                   "--from-sim-truth", "--sigma", str(PAPER.bearing_std), "--count", str(steps + 1)],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        assert wait_until(lambda: len(list(pair.a.info.peers_zid())) >= 3, 60), "the sensor did not connect"
-        with Service(config, session=pair.a) as svc:
-            assert svc.wait(timeout=90), "mission did not complete"
-        assert sensor.wait(timeout=20) == 0
+        with sim_and_example_sensor(pair, "--count", str(steps + 1)) as sensor:
+            with Service(config, session=pair.a) as svc:
+                assert svc.wait(timeout=90), "mission did not complete"
+            assert sensor.wait(timeout=20) == 0
     finally:
-        for p in (sensor, sim):
-            if p is not None and p.poll() is None:
-                p.terminate()
-                p.wait(timeout=20)
         pair.b.close()
         pair.a.close()
     with Journal(config.journal) as j:
