@@ -119,6 +119,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.world_origin_restored = False
         self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
         self.counters: Counter = Counter()
+        self._start_vehicle_control()   # its parts (VehicleControl), before the restore below
         #: the newest refusals, each checked once when made: diagnostics carries them as they are
         self.rejections: deque[Rejection] = deque(maxlen=MAX_REJECTIONS)
         #: see DIAGNOSTICS_INTERVAL (0: a message for every refusal)

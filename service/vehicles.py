@@ -86,8 +86,6 @@ from robustloc.bridges.autopilot import (
     MissionAck,
     MissionRequest,
     ReportedTarget,
-    DataStream,
-    MessageInterval,
     RequestMessage,
     SetMode,
     TAKEOVER_COMMANDS,
@@ -97,6 +95,7 @@ from robustloc.bridges.autopilot import (
 from robustloc.bridges.geodesy import geodetic_to_local, is_geodetic_point
 from robustloc.graphs.archive import HOT_ROWS, Rows
 from robustloc.scenario_files import float32_problem
+from robustloc.service.telemetry_rates import RateRequests, TelemetryRates, median_gap
 
 log = logging.getLogger(__name__)
 
@@ -129,16 +128,6 @@ ORIGIN_REQUESTS = 5
 #: how many times (``command_retry`` s apart) the service reads a vehicle's failsafe parameters
 #: (:meth:`VehicleControl.ask_failsafe_params`) before it gives up: then they stay unknown
 PARAM_READS = 5
-#: the telemetry the service reads at its rate (``telemetry_rate_hz``): message id -> the
-#: REQUEST_DATA_STREAM group that holds it on ArduPilot (SRn_POSITION, SRn_EXTRA1)
-RATE_MESSAGES = {M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: M.MAV_DATA_STREAM_POSITION,
-                 M.MAVLINK_MSG_ID_ATTITUDE: M.MAV_DATA_STREAM_EXTRA1}
-#: times (one per ``command_retry``) the rate is asked for while its COMMAND_ACKs have not come
-RATE_REQUESTS = 3
-#: samples of a message whose median interval tells the rate the vehicle sends it at
-RATE_SAMPLES = 5
-#: a message whose median interval is within this factor of the one asked for is at the rate already
-RATE_SLACK = 1.25
 #: GUIDED / arm commands (one per ``command_retry``) a vehicle may take without becoming
 #: ready before health says so (``vehicles_not_ready``): its pre-arm checks fail, or it
 #: ignores the commands
@@ -237,12 +226,6 @@ def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
     return (sensor, seq, time) if seq else (sensor, 0, time, azimuth)
 
 
-def median_gap(times: list[float]) -> float:
-    """The median of the increasing intervals between ``times`` (s); 0 without one."""
-    gaps = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
-    return gaps[len(gaps) // 2] if gaps else 0.0
-
-
 def interpolation_error(max_acceleration: float, since: float, until: float) -> float:
     """m: the farthest a vehicle whose acceleration (speeding up, braking or turning) never
     exceeds ``max_acceleration`` m/s² can be from the point interpolated linearly between
@@ -317,16 +300,8 @@ class VehicleState:
     origin_wall: float | None = None  # wall of its first heartbeat, then of the last request for the origin
     origin_requests: int = 0
     origin_asked: bool = False        # the service's request for the origin awaits its COMMAND_ACK
-    attitude_times: deque = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))   # its ATTITUDEs' clock s
-    #: the telemetry rate (VehicleControl.ask_telemetry_rates): the message ids found at it,
-    #: answered or given up on; the one whose SET_MESSAGE_INTERVAL is in flight (None: none),
-    #: the requests sent of it, wall s of the last request or answer; vehicle clock s after
-    #: which its samples tell the rate it sends at (a silence, maybe a boot, starts it afresh)
-    rate_settled: set = field(default_factory=set)
-    rate_pending: int | None = None
-    rate_requests: int = 0
-    rate_wall: float = -math.inf
-    rate_since: dict = field(default_factory=dict)
+    #: its telemetry-rate requests (:class:`~robustloc.service.telemetry_rates.TelemetryRates`)
+    rates: RateRequests = field(default_factory=RateRequests)
     unmapped: list = field(default_factory=list)   # Unix-stamped Bearings before the first SYSTEM_TIME
     bearings_used: int = 0           # its bearings the estimator took (its first look is one)
     bearings_refused: int = 0        # its bearings refused since it last had one accepted
@@ -648,31 +623,6 @@ class VehicleState:
         self._period = (newest, period)
         return period
 
-    def sent_every(self, msg_id: int, since: float = -math.inf) -> float | None:
-        """s (vehicle clock) between the vehicle's ``msg_id`` (one of RATE_MESSAGES) as it
-        sends them now: the median interval of its last RATE_SAMPLES, of those after vehicle
-        time ``since`` s; None before those came."""
-        n = len(self.telemetry)
-        times = [self.telemetry[i][0] for i in range(max(0, n - RATE_SAMPLES), n)] \
-            if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED else list(self.attitude_times)
-        times = [t for t in times if t > since]
-        return median_gap(times) if len(times) >= RATE_SAMPLES else None
-
-    def newest_of(self, msg_id: int) -> float:
-        """Vehicle clock s of its newest ``msg_id`` (one of RATE_MESSAGES); -inf before one."""
-        if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            return self.telemetry_time
-        return self.attitude_times[-1] if self.attitude_times else -math.inf
-
-    def rates_afresh(self) -> None:
-        """Its telemetry rates are to be measured again, on samples from now on: it was
-        silent (an autopilot is while it boots, and a rebooted ArduPilot sends at its SRn_
-        rates again, the intervals a station set gone), so what was found or asked before
-        may no longer hold. A request in flight is forgotten: its answer is not waited for."""
-        self.rate_settled = set()
-        self.rate_pending, self.rate_requests = None, 0
-        self.rate_since = {m: self.newest_of(m) for m in RATE_MESSAGES}
-
     @property
     def telemetry_time(self) -> float:
         return self.telemetry[-1][0] if self.telemetry else -math.inf
@@ -741,7 +691,12 @@ class VehicleState:
 
 class VehicleControl:
     """The link and mission controller (mixed into ServiceCore; uses its vehicles,
-    journal, estimator, outputs and encoder)."""
+    journal, estimator, outputs and encoder). Its parts, each with the state it alone uses:
+    :attr:`telemetry_rates` (:class:`~robustloc.service.telemetry_rates.TelemetryRates`)."""
+
+    def _start_vehicle_control(self) -> None:
+        """Make the parts (before anything is restored or handled)."""
+        self.telemetry_rates = TelemetryRates(self)
 
     def heard_at(self, vs: VehicleState) -> float | None:
         """Clock s the vehicle's autopilot's heartbeat last arrived: the transport's stamp
@@ -808,8 +763,7 @@ class VehicleControl:
                 self._clock_back(vs, tm.time, now, arrived)
             if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:
                 vs.yaw = tm.yaw
-                if math.isfinite(tm.time) and (not vs.attitude_times or tm.time > vs.attitude_times[-1]):
-                    vs.attitude_times.append(tm.time)
+                vs.rates.attitude(tm.time)
                 vs.attitude_seen = True
                 if not vs.registered and vs.first_position is not None and vs.link != Link.REBOOTED:
                     self._register_and_release(vs, now)
@@ -837,7 +791,7 @@ class VehicleControl:
                     self.reject("mavlink", f"vehicle {vehicle} refused the request for its GPS_GLOBAL_ORIGIN: "
                                            f"result {tm.result}")
             elif tm.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-                self._on_rate_ack(vs, tm, now)
+                self.telemetry_rates.on_ack(vs, tm, now)
             elif not tm.accepted:
                 if vs.own_change is not None and tm.command in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM):
                     vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
@@ -1134,99 +1088,17 @@ class VehicleControl:
             vs.failsafe_station = int(pv.value)
 
     def ask_telemetry_rates(self, now: float) -> None:
-        """Ask each vehicle for the telemetry the service reads (RATE_MESSAGES: its
-        LOCAL_POSITION_NED and ATTITUDE) at ``telemetry_rate_hz`` with
-        MAV_CMD_SET_MESSAGE_INTERVAL, each once it has sent RATE_SAMPLES of it, and only if
-        it sends it slower than that (RATE_SLACK): a rate a ground station on the link asked
-        for is never lowered, and one a station set back later is not fought over. Of a
-        vehicle whose link is configuring, ready or connected, whose clock was seen to go on,
-        and that is the service's (never of one an operator took over, nor while it may be its
-        operator's: :attr:`VehicleState.failsafe_wait`).
-
-        One request is in flight at a time: a COMMAND_ACK says which command it answers but
-        not which message, so an answer is the in-flight request's (:meth:`_on_rate_ack`),
-        and the next request goes ``command_retry`` s after it (a late answer to a re-sent
-        request then finds none in flight and is only counted). The vehicle's own samples
-        are the confirmation: a message seen at the rate since its request is settled without
-        its answer (a lost ack). Without either, the request goes again every
-        ``command_retry`` s, at most RATE_REQUESTS times. After a silence of the vehicle (a
-        boot: every message of it, not one heartbeat lost beside its telemetry,
-        :meth:`VehicleState.rates_afresh`) every rate is measured and asked again."""
-        rate = self.config.telemetry_rate_hz
-        if rate <= 0:
+        """Ask each vehicle for the telemetry the service reads at ``telemetry_rate_hz``
+        (:meth:`TelemetryRates.ask`): of a vehicle whose link is configuring, ready or
+        connected, whose clock was seen to go on, and that is the service's (never of one an
+        operator took over, nor while it may be its operator's:
+        :attr:`VehicleState.failsafe_wait`)."""
+        if self.config.telemetry_rate_hz <= 0:
             return
-        interval = 1.0 / rate
         for vs in self.vehicles.values():
-            if vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE or vs.failsafe_wait is not None or not vs.clock_checked \
-                    or now - vs.rate_wall < self.config.command_retry:
-                continue
-            m = vs.rate_pending
-            if m is not None:
-                every = vs.sent_every(m, vs.rate_since.get(m, -math.inf))
-                if every is not None and every <= interval * RATE_SLACK:
-                    # at the rate since it was asked: the answer was lost on the way
-                    vs.rate_settled.add(m)
-                    vs.rate_pending, vs.rate_requests, vs.rate_wall = None, 0, now
-                    self.counters["vehicle.message_interval_seen"] += 1
-                    continue
-                if vs.rate_requests >= RATE_REQUESTS:   # no answer: asked enough (no retry storm)
-                    vs.rate_settled.add(m)
-                    vs.rate_pending, vs.rate_requests, vs.rate_wall = None, 0, now
-                    self.counters["vehicle.message_interval_unanswered"] += 1
-                    self.reject("mavlink", f"vehicle {vs.vehicle} did not answer SET_MESSAGE_INTERVAL of "
-                                           f"{M.mavlink_map[m].msgname} ({RATE_REQUESTS} times): it stays at its "
-                                           "own rate")
-                    continue
-            else:
-                for candidate in RATE_MESSAGES:
-                    every = None if candidate in vs.rate_settled \
-                        else vs.sent_every(candidate, vs.rate_since.get(candidate, -math.inf))
-                    if every is None:   # settled, or its rate not known yet (none sent: none read)
-                        continue
-                    if every <= interval * RATE_SLACK:
-                        vs.rate_settled.add(candidate)
-                        self.counters["vehicle.telemetry_rate_met"] += 1
-                    elif m is None:
-                        m = candidate
-                if m is None:
-                    continue
-                # what it sends after this request tells whether it took it
-                vs.rate_pending, vs.rate_requests, vs.rate_since[m] = m, 0, vs.newest_of(m)
-            vs.rate_requests, vs.rate_wall = vs.rate_requests + 1, now
-            self.counters["command.set_message_interval"] += 1
-            self._send_command(vs, MessageInterval(m, int(round(interval * 1e6))))
-
-    def _on_rate_ack(self, vs: VehicleState, ack: CommandAck, now: float) -> None:
-        """A COMMAND_ACK of SET_MESSAGE_INTERVAL from the vehicle to the service: the answer
-        to the request in flight (:meth:`ask_telemetry_rates`), if there is one; else a late
-        answer to a request already settled (re-sent, or seen at its rate), counted
-        (``vehicle.message_interval_ack_unmatched``) and nothing more. Counted by its result
-        (``vehicle.message_interval_accepted``, ``_unsupported``, ``_denied``, ...); any but
-        ACCEPTED refused on diagnostics with the message's name. UNSUPPORTED (ArduPilot
-        before 4.0 has no such command) falls back to REQUEST_DATA_STREAM of the message's
-        group, once. Asked again only after a silence of the vehicle (its boot resets it)."""
-        msg_id = vs.rate_pending
-        if msg_id is None:
-            self.counters["vehicle.message_interval_ack_unmatched"] += 1
-            return
-        vs.rate_settled.add(msg_id)
-        vs.rate_pending, vs.rate_requests, vs.rate_wall = None, 0, now
-        result = M.enums["MAV_RESULT"][ack.result].name.removeprefix("MAV_RESULT_") \
-            if ack.result in M.enums["MAV_RESULT"] else str(ack.result)
-        self.counters[f"vehicle.message_interval_{result.lower()}"] += 1
-        if ack.accepted:
-            return
-        name = M.mavlink_map[msg_id].msgname
-        rate = self.config.telemetry_rate_hz
-        if ack.result == M.MAV_RESULT_UNSUPPORTED:
-            self.counters["command.request_data_stream"] += 1
-            self._send_command(vs, DataStream(RATE_MESSAGES[msg_id], math.ceil(rate)))
-            fallback = f"asked with REQUEST_DATA_STREAM (group {RATE_MESSAGES[msg_id]}) instead"
-        else:
-            fallback = "its telemetry stays at its own rate"
-        self.reject("mavlink", f"vehicle {vs.vehicle} refused SET_MESSAGE_INTERVAL of {name} at {rate:g} Hz: "
-                               f"{result}; {fallback}")
+            if vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
+                    and vs.control == Control.SERVICE and vs.failsafe_wait is None and vs.clock_checked:
+                self.telemetry_rates.ask(vs, now)
 
     def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float, arrived: float) -> None:
         """The autopilot's heartbeat, taken at ``now``, that arrived at ``arrived`` (clock s)."""
@@ -1241,12 +1113,9 @@ class VehicleControl:
         # can be its first (not one that came in its steady rhythm while the worker was stuck)
         silent = vs.hb_heard is None or arrived - vs.hb_heard > BOOT_SILENCE
         quiet, vs.quiet_longest = vs.quiet_longest, 0.0
-        if silent and vs.hb_heard is not None and quiet > BOOT_SILENCE \
-                and (vs.rate_settled or vs.rate_pending is not None):
-            # maybe its boot (all of it silent, not a heartbeat lost beside its telemetry): a
-            # rebooted ArduPilot is at its SRn_ rates again
-            vs.rates_afresh()
-            self.counters["vehicle.telemetry_rate_recheck"] += 1
+        if silent and vs.hb_heard is not None and quiet > BOOT_SILENCE:
+            # maybe its boot (all of it silent, not a heartbeat lost beside its telemetry)
+            self.telemetry_rates.after_silence(vs)
         vs.hb_wall, vs.hb_heard = now, arrived
         if vs.origin_wall is None:
             vs.origin_wall = now

@@ -33,7 +33,7 @@ from robustloc.cli import main
 from robustloc.errors import ConfigError
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
-from robustloc.service.vehicles import RATE_REQUESTS, RATE_SAMPLES
+from robustloc.service.telemetry_rates import RATE_REQUESTS, RATE_SAMPLES, sent_every
 from robustloc.sim.ardupilot import GUIDED, MANUAL
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 from robustloc.sim.transports import ZenohTransport
@@ -382,7 +382,7 @@ def test_zero_asks_for_nothing(tmp_path):
         for _ in range(5):
             rig.second()
         assert rig.asked() == [] and "command.set_message_interval" not in rig.core.counters
-        assert rig.core.vehicles[1].sent_every(POS) == pytest.approx(1.0)
+        assert sent_every(rig.core.vehicles[1], POS) == pytest.approx(1.0)
     finally:
         rig.journal.close()
 
