@@ -19,9 +19,10 @@ import numpy as np
 from robustloc.errors import ConfigError, RobustlocError, StorageError
 from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
+from robustloc.service.failsafe_watch import NOT_RESUMED
 from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.service.vehicles import (
-    BOOT_LIKE_WAIT, MISSED_WINDOW, NOT_READY_COMMANDS, NOT_RESUMED, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase,
+    BOOT_LIKE_WAIT, MISSED_WINDOW, NOT_READY_COMMANDS, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase,
 )
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
@@ -272,7 +273,7 @@ class ServiceApi:
         """``{"command": "resume", "vehicle": N}``: vehicle N alone goes on with the running
         mission (the others and the mission's state are untouched); ConfigError if the
         mission is not running or the vehicle rebooted. True if it was its operator's, awaited
-        its failsafe's words (:attr:`VehicleState.failsafe_wait`: the operator has said it is
+        its failsafe's words (:attr:`FailsafeFacts.wait`: the operator has said it is
         the service's) or was held for want of bearings; one the service already drives is
         left as it is (its target is out: nothing is sent)."""
         v = vs.vehicle
@@ -290,7 +291,7 @@ class ServiceApi:
         released = vs.control == Control.OPERATOR
         if released:   # configured again: once ready, it goes on from there (_configure)
             self.release_operator(vs, now, f"resume request for vehicle {v}")
-        elif vs.failsafe_wait is not None:   # the operator says whose it is: no wait for its words
+        elif vs.failsafe.wait is not None:   # the operator says whose it is: no wait for its words
             released = True
             self.end_failsafe_wait(vs, now, f"resume request for vehicle {v}")
         unheld = self._unhold_on_request(vs, "resume")

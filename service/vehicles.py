@@ -34,11 +34,11 @@ next from where the vehicle is (:meth:`VehicleState.handed_back`). The one confi
 armed) seen when the service's link to the vehicle comes back (its heartbeat was lost, or
 the service restarted), and only when the vehicle's own words say it was its GCS failsafe
 (Rover's "GCS Failsafe" or "GCS Failsafe Cleared", GCS_FAILSAFE_TEXTS) and no other ground
-station was heard driving it around the outage (:meth:`VehicleState.failsafe_evidence`): a
+station was heard driving it around the outage (:func:`failsafe_watch.failsafe_evidence`): a
 station's HOLD made while the service heard nothing looks the same on the wire. Until the
 words come (at most ``heartbeat_timeout`` s of arrivals) nothing is sent; without them the
-human wins (:attr:`VehicleState.failsafe_wait`). One failsafe is taken back once: a failsafe's
-mode seen after that, in the window or not, is a new change (:attr:`VehicleState.failsafe_taken`). Across
+human wins (:attr:`FailsafeFacts.wait`). One failsafe is taken back once: a failsafe's
+mode seen after that, in the window or not, is a new change (:attr:`FailsafeFacts.taken`). Across
 a restart the same rule holds: what the service left each vehicle in (ready, its own
 change, a reboot) is journaled as a ``control`` event with a ``link`` field, and the first
 heartbeat after the restart is judged against it (:attr:`VehicleState.left_as`); a takeover
@@ -63,7 +63,6 @@ from __future__ import annotations
 import enum
 import logging
 import math
-import re
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -95,6 +94,8 @@ from robustloc.bridges.autopilot import (
 from robustloc.bridges.geodesy import geodetic_to_local, is_geodetic_point
 from robustloc.graphs.archive import HOT_ROWS, Rows
 from robustloc.scenario_files import float32_problem
+from robustloc.service.failsafe_watch import (
+    CHANGED_BEFORE_WORDS, NOT_RESUMED, FailsafeFacts, FailsafeWatch)
 from robustloc.service.telemetry_rates import RateRequests, TelemetryRates, median_gap
 
 log = logging.getLogger(__name__)
@@ -125,9 +126,6 @@ MISSED_WINDOW = 60.0
 #: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
 #: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
 ORIGIN_REQUESTS = 5
-#: how many times (``command_retry`` s apart) the service reads a vehicle's failsafe parameters
-#: (:meth:`VehicleControl.ask_failsafe_params`) before it gives up: then they stay unknown
-PARAM_READS = 5
 #: GUIDED / arm commands (one per ``command_retry``) a vehicle may take without becoming
 #: ready before health says so (``vehicles_not_ready``): its pre-arm checks fail, or it
 #: ignores the commands
@@ -150,23 +148,6 @@ TARGET_REPORT_M = 0.05
 TARGET_REPORT_REL = 1e-3
 #: the service's own targets remembered per vehicle until one it sent later is reported
 OWN_TARGETS = 64
-#: the modes an autopilot's failsafe enters (ArduPilot Rover FS_ACTION: Hold, RTL, SmartRTL),
-#: armed: only these, seen just after the service's link came back, can be its own failsafe's
-FAILSAFE_MODES = frozenset((autopilot.Mode.HOLD, autopilot.Mode.RTL, autopilot.Mode.SMART_RTL))
-#: the words ArduPilot Rover says of its GCS failsafe (Rover/failsafe.cpp, STATUSTEXT): "GCS
-#: Failsafe" (WARNING) as it takes its FS_ACTION, "GCS Failsafe Cleared" (INFO) once the
-#: heartbeat of its SYSID_MYGCS comes back, before any heartbeat that is not MAV_STATE_CRITICAL.
-#: The same words of another failsafe ("Throttle Failsafe": its RC link's) name no failsafe of
-#: the service's link (:func:`failsafe_words`)
-GCS_FAILSAFE_TEXTS = ("GCS Failsafe", "GCS Failsafe Cleared")
-#: Rover's words of any failsafe event: "<type> Failsafe", "<type> Failsafe Cleared"
-FAILSAFE_TEXT = re.compile(r"(?P<kind>[A-Za-z][A-Za-z0-9 ]*) Failsafe( Cleared)?")
-#: what follows a takeover's reason when ``auto_resume_after_own_failsafe`` did not take the vehicle
-#: back (then why not: health's ``not_resumed``)
-NOT_RESUMED = "; not resumed (auto_resume_after_own_failsafe): "
-#: why a failsafe's mode after an outage is not taken back when the vehicle never said it was its GCS failsafe
-NO_FAILSAFE_WORDS = ('no word of a GCS failsafe from the vehicle ("GCS Failsafe" or "GCS Failsafe Cleared") '
-                     "within heartbeat_timeout s of that heartbeat")
 
 
 class Link(enum.StrEnum):
@@ -207,17 +188,6 @@ class Mission(enum.StrEnum):
     PAUSED = "paused"
     STOPPED = "stopped"
     COMPLETED = "completed"
-
-
-def failsafe_words(text: str) -> bool | None:
-    """What an autopilot's STATUSTEXT says of a failsafe event, in Rover's words
-    (FAILSAFE_TEXT): True, its GCS failsafe (GCS_FAILSAFE_TEXTS); False, another failsafe
-    ("Throttle Failsafe"); None, no failsafe event ("PreArm: Throttle below failsafe", "Mode
-    HOLD")."""
-    text = text.strip()
-    if text in GCS_FAILSAFE_TEXTS:
-        return True
-    return False if FAILSAFE_TEXT.fullmatch(text) else None
 
 
 def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
@@ -364,28 +334,12 @@ class VehicleState:
     #: newest sample then: when its operator took it, if so); judged by its clock
     #: (:meth:`VehicleControl._judge_boot_like`)
     boot_like: tuple[str, float, float] | None = None
-    #: arrival (clock s) of the autopilot's last STATUSTEXT of its GCS failsafe (:func:`failsafe_words`)
-    gcs_failsafe_said: float | None = None
-    #: (text, arrival clock s) of its last STATUSTEXT that names another failsafe
-    other_failsafe_said: tuple[str, float] | None = None
     #: (system, clock s) of the last other ground station heard driving it: a command on its
     #: key, or the vehicle's accepted answer to one (also while its link is lost)
     station_heard: tuple[int, float] | None = None
-    #: a failsafe's mode seen just after its link came back, with ``auto_resume_after_own_failsafe``
-    #: and no word of the vehicle's yet: (the reason it is its operator's if none comes, the
-    #: arrival clock s by which it must); nothing is sent meanwhile but the read of its failsafe's
-    #: parameters (:meth:`VehicleControl.ask_failsafe_params`; :meth:`VehicleControl._judge_failsafe_wait`)
-    failsafe_wait: tuple[str, float] | None = None
-    #: :attr:`back_wall` of the outage whose failsafe was taken back as the vehicle's own: the
-    #: window after it is spent (a failsafe's mode seen next in it is a new change, a pilot's)
-    failsafe_taken: float | None = None
-    #: the station whose heartbeat its GCS failsafe watches (its SYSID_MYGCS, or MAV_GCS_SYSID)
-    #: and its FS_ACTION, as its PARAM_VALUEs said (any station's read or set: the vehicle's
-    #: value either way); None: not known
-    failsafe_station: int | None = None
-    failsafe_action: int | None = None
-    param_reads: int = 0              # PARAM_REQUEST_READ rounds sent (:meth:`VehicleControl.ask_failsafe_params`)
-    param_read_wall: float | None = None   # wall s of the last of them
+    #: what it said of its failsafes, and its failsafe's parameters
+    #: (:class:`~robustloc.service.failsafe_watch.FailsafeWatch`)
+    failsafe: FailsafeFacts = field(default_factory=FailsafeFacts)
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
     #: arrivals (clock s) of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
@@ -480,42 +434,6 @@ class VehicleState:
         new bearing since the last plan is one more blind move, one after a bearing none."""
         self.blind_moves = self.blind_moves + 1 if self.bearings_used == self.bearings_at_plan else 0
         self.bearings_at_plan = self.bearings_used
-
-    def failsafe_evidence(self, margin: float, system_id: int, reads_left: bool) -> tuple[bool | None, str]:
-        """Whether the failsafe's mode it was found in as its link came back is its GCS failsafe
-        for the service's lost link, on what was heard since the outage began (its last
-        heartbeat before the loss; after a restart of ours, since the start): (True, ""): its
-        own words say so (GCS_FAILSAFE_TEXTS), no other station was heard and its parameters
-        agree (:meth:`failsafe_setup`); (False, why not): a ground station was heard driving it
-        from ``margin`` s before the outage, its words name another failsafe, or its parameters
-        do not agree; (None, ...): no word of it, or of its parameters, yet. Where it is not
-        known, the human wins: only True lets ``auto_resume_after_own_failsafe`` take it back."""
-        since = -math.inf if self.back_after_restart or self.lost_heard is None else self.lost_heard
-        if self.station_heard is not None and self.station_heard[1] >= since - margin:
-            return False, f"a ground station (system {self.station_heard[0]}) was heard driving it around the outage"
-        if self.other_failsafe_said is not None and self.other_failsafe_said[1] >= since:
-            return False, (f'its own words name another failsafe ("{self.other_failsafe_said[0]}"), not the GCS '
-                           "failsafe of the service's link")
-        if self.gcs_failsafe_said is not None and self.gcs_failsafe_said >= since:
-            return self.failsafe_setup(system_id, reads_left)
-        return None, ""
-
-    def failsafe_setup(self, system_id: int, reads_left: bool) -> tuple[bool | None, str]:
-        """Whether its failsafe's parameters make its mode the GCS failsafe of the service's link:
-        its GCS failsafe watches ``system_id`` (SYSID_MYGCS) and its mode is one FS_ACTION
-        enters (autopilot.FS_ACTION_MODES). (None, why): not read yet, ``reads_left``; (False,
-        why not) else, unknown included: the human wins."""
-        if self.failsafe_station is None or self.failsafe_action is None:
-            missing = " and ".join(n for n, v in (("SYSID_MYGCS", self.failsafe_station),
-                                                  ("FS_ACTION", self.failsafe_action)) if v is None)
-            return (None if reads_left else False), f"its {missing} not known (PARAM_REQUEST_READ unanswered)"
-        if self.failsafe_station != system_id:
-            return False, (f"its GCS failsafe watches system {self.failsafe_station} (SYSID_MYGCS), not the "
-                           f"service's {system_id}: another station's link")
-        if self.mode not in autopilot.FS_ACTION_MODES.get(self.failsafe_action, ()):
-            return False, (f"{autopilot.mode_name(self.mode)} is not what its FS_ACTION {self.failsafe_action} "
-                           "enters: changed by a human")
-        return True, ""
 
     def handed_back(self) -> None:
         """Its operator hands it back (a resume, live or read back from the journal): the
@@ -692,11 +610,13 @@ class VehicleState:
 class VehicleControl:
     """The link and mission controller (mixed into ServiceCore; uses its vehicles,
     journal, estimator, outputs and encoder). Its parts, each with the state it alone uses:
-    :attr:`telemetry_rates` (:class:`~robustloc.service.telemetry_rates.TelemetryRates`)."""
+    :attr:`telemetry_rates` (:class:`~robustloc.service.telemetry_rates.TelemetryRates`),
+    :attr:`failsafe_watch` (:class:`~robustloc.service.failsafe_watch.FailsafeWatch`)."""
 
     def _start_vehicle_control(self) -> None:
         """Make the parts (before anything is restored or handled)."""
         self.telemetry_rates = TelemetryRates(self)
+        self.failsafe_watch = FailsafeWatch(self)
 
     def heard_at(self, vs: VehicleState) -> float | None:
         """Clock s the vehicle's autopilot's heartbeat last arrived: the transport's stamp
@@ -815,20 +735,19 @@ class VehicleControl:
                     for b in waiting:
                         self._check_unix_bearing(vs, b, now)
         elif isinstance(tm, autopilot.ParamValue):
-            self._on_param_value(vs, tm)
-            if vs.failsafe_wait is not None and self._judge_failsafe_wait(vs) and vs.link == Link.CONFIGURING:
-                self._configure(vs, now)
+            self.failsafe_watch.on_param_value(vs, tm)
+            self._failsafe_heard(vs, now)
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
             vs.status_text = tm.text   # e.g. ArduPilot's "PreArm: ..." while it refuses to arm
-            said = failsafe_words(tm.text)
-            if said is not None:
-                if said:
-                    vs.gcs_failsafe_said = arrived
-                else:
-                    vs.other_failsafe_said = (tm.text.strip(), arrived)
-                if vs.failsafe_wait is not None and self._judge_failsafe_wait(vs) and vs.link == Link.CONFIGURING:
-                    self._configure(vs, now)
+            if self.failsafe_watch.on_status_text(vs, tm.text, arrived):
+                self._failsafe_heard(vs, now)
+
+    def _failsafe_heard(self, vs: VehicleState, now: float) -> None:
+        """Something of its failsafe was heard (a word, a parameter): a wait for its words is
+        judged on it (:meth:`FailsafeWatch.judge_wait`), and a vehicle judged configured."""
+        if vs.failsafe.wait is not None and self.failsafe_watch.judge_wait(vs) and vs.link == Link.CONFIGURING:
+            self._configure(vs, now)
 
     def _not_rover(self, vs: VehicleState, why: str) -> None:
         """Its autopilot's heartbeat is none of an ArduPilot Rover's (:func:`autopilot.not_rover`:
@@ -1030,14 +949,14 @@ class VehicleControl:
         before a start too: a view maps through the origin before the first plan): the
         request only asks the vehicle to send a message, it changes nothing on it. Only of
         a vehicle whose link is configuring, ready or connected and whose clock was seen to go on;
-        never of one an operator took over or that may be its operator's (:attr:`VehicleState.failsafe_wait`),
+        never of one an operator took over or that may be its operator's (:attr:`FailsafeFacts.wait`),
         nor of a rebooted one (its new origin would be
         ignored, :meth:`_on_origin`). Its COMMAND_ACK is told from a ground station's by
         ``origin_asked``."""
         for vs in self.vehicles.values():
             if vs.origin is not None or vs.origin_wall is None or vs.origin_requests >= ORIGIN_REQUESTS \
                     or vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE or vs.failsafe_wait is not None \
+                    or vs.control != Control.SERVICE or vs.failsafe.wait is not None \
                     or not vs.clock_checked \
                     or now - vs.origin_wall < self.config.command_retry:
                 continue
@@ -1047,57 +966,27 @@ class VehicleControl:
 
     def ask_failsafe_params(self, now: float) -> None:
         """With ``auto_resume_after_own_failsafe``, read each vehicle's failsafe parameters
-        (autopilot.GCS_SYSID_PARAMS, FS_ACTION) with PARAM_REQUEST_READ, those not known yet,
-        ``command_retry`` s apart, at most PARAM_READS times (:meth:`VehicleState.failsafe_setup`
-        judges them; unknown, the human wins). A read changes nothing on the vehicle; it goes
+        (:meth:`FailsafeWatch.ask_params`). A read changes nothing on the vehicle; it goes
         only to one whose link is configuring, ready or connected and that is the service's
         (also while its failsafe's words are awaited: they decide whose it is), never to one
         an operator took over."""
         if not self.config.auto_resume_after_own_failsafe:
             return
         for vs in self.vehicles.values():
-            if (vs.failsafe_station is not None and vs.failsafe_action is not None) or vs.param_reads >= PARAM_READS \
-                    or vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE \
-                    or (vs.param_read_wall is not None and now - vs.param_read_wall < self.config.command_retry):
-                continue
-            vs.param_read_wall, vs.param_reads = now, vs.param_reads + 1
-            # the newer name only once the older went unanswered (a vehicle answers the one it has)
-            station = autopilot.GCS_SYSID_PARAMS[:1 if vs.param_reads == 1 else 2]
-            names = (station if vs.failsafe_station is None else ()) + (("FS_ACTION",) if vs.failsafe_action is None else ())
-            for name in names:
-                self.counters["command.param_read"] += 1
-                self._send_command(vs, autopilot.ParamRead(name))
-            if vs.param_reads == PARAM_READS:
-                self.counters["vehicle.param_reads_exhausted"] += 1
-
-    def _on_param_value(self, vs: VehicleState, pv: autopilot.ParamValue) -> None:
-        """A PARAM_VALUE of its autopilot: the failsafe's station or action, whoever asked; a
-        value that cannot be one (not an integer in range) is refused, counted, and changes nothing."""
-        if pv.name not in autopilot.GCS_SYSID_PARAMS and pv.name != "FS_ACTION":
-            return
-        lo, hi = (1, 255) if pv.name != "FS_ACTION" else (0, 255)
-        if not (math.isfinite(pv.value) and pv.value == int(pv.value) and lo <= pv.value <= hi):
-            self.reject("mavlink", f"vehicle {vs.vehicle} PARAM_VALUE {pv.name} {pv.value!r} is no value of it",
-                        publish=False)
-            return
-        self.counters["vehicle.failsafe_param"] += 1
-        if pv.name == "FS_ACTION":
-            vs.failsafe_action = int(pv.value)
-        else:
-            vs.failsafe_station = int(pv.value)
+            if vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED) and vs.control == Control.SERVICE:
+                self.failsafe_watch.ask_params(vs, now)
 
     def ask_telemetry_rates(self, now: float) -> None:
         """Ask each vehicle for the telemetry the service reads at ``telemetry_rate_hz``
         (:meth:`TelemetryRates.ask`): of a vehicle whose link is configuring, ready or
         connected, whose clock was seen to go on, and that is the service's (never of one an
         operator took over, nor while it may be its operator's:
-        :attr:`VehicleState.failsafe_wait`)."""
+        :attr:`FailsafeFacts.wait`)."""
         if self.config.telemetry_rate_hz <= 0:
             return
         for vs in self.vehicles.values():
             if vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    and vs.control == Control.SERVICE and vs.failsafe_wait is None and vs.clock_checked:
+                    and vs.control == Control.SERVICE and vs.failsafe.wait is None and vs.clock_checked:
                 self.telemetry_rates.ask(vs, now)
 
     def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float, arrived: float) -> None:
@@ -1191,20 +1080,12 @@ class VehicleControl:
             # Seen just after the link came back, or on the service's restart (heartbeats of
             # the outage arrive first), a failsafe's mode, still armed, is most likely the
             # vehicle's failsafe for the service's own lost link (FAILSAFE_MODES); a disarm or
-            # a pilot's mode never is. "Just after" is between the two heartbeats' arrivals: a
-            # worker that stalled, then took what queued meanwhile, does not bring a later
-            # mode change (an operator's HOLD) into the window; once its failsafe was taken back the
-            # window is spent: Rover's GCS failsafe, cleared, does not come again while the service's
-            # heartbeat reaches it, so a failsafe's mode after that is a new change (a pilot's RC switch)
-            back = vs.back_wall is not None and vs.failsafe_taken != vs.back_wall \
-                and arrived - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
+            # a pilot's mode never is (FailsafeWatch.window_open) ...
+            back = self.failsafe_watch.window_open(vs, arrived)
             # ... and only when the vehicle's own words say it was its GCS failsafe and no other
-            # station was heard driving it (VehicleState.failsafe_evidence): a station's HOLD made
+            # station was heard driving it (failsafe_watch.failsafe_evidence): a station's HOLD made
             # while the service heard nothing looks the same on the wire
-            auto = back and vs.armed and vs.mode in FAILSAFE_MODES and self.config.auto_resume_after_own_failsafe
-            said, why_not = self._failsafe_evidence(vs) if auto else (None, "")
-            if auto and said:
-                vs.failsafe_taken = vs.back_wall
+            auto, said, why_not = self.failsafe_watch.judge_return(vs, back)
             if not (auto and said):
                 where = ("" if not back else " while the service was down" if vs.back_after_restart
                          else " while its link was lost")
@@ -1212,19 +1093,10 @@ class VehicleControl:
                 entered = vs.mode == GUIDED and before is not None and before[0] != GUIDED
                 reason = (f"{'entered GUIDED' if entered else 'left GUIDED/armed'} (mode {vs.mode}, armed "
                           f"{vs.armed}) without a command of the service" + where)
-                if auto and said is None and vs.failsafe_wait is None:
-                    # Rover says "GCS Failsafe Cleared" once the service's heartbeat reaches it
-                    # again (its "GCS Failsafe" went out while the link was down): nothing is
-                    # sent until it comes, or heartbeat_timeout s of arrivals pass without it
-                    vs.failsafe_wait = (reason + NOT_RESUMED,
-                                        arrived + self.config.heartbeat_timeout)
-                    self.counters["vehicle.failsafe_words_awaited"] += 1
-                    log.info("vehicle %d in %s, armed, as its link came back: nothing sent until it says it was its "
-                             "GCS failsafe (at most %g s)", vehicle, autopilot.mode_name(vs.mode),
-                             self.config.heartbeat_timeout)
+                if auto and said is None and vs.failsafe.wait is None:
+                    self.failsafe_watch.await_words(vs, reason, arrived)   # nothing sent until they come
                 elif auto:
-                    why_not = why_not or "its mode changed again before it said a word of a GCS failsafe"
-                    self._operator_takeover(vs, reason + NOT_RESUMED + why_not)
+                    self._operator_takeover(vs, reason + NOT_RESUMED + (why_not or CHANGED_BEFORE_WORDS))
                 elif not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times) and (
                         silent or vs.back_since is not None):
                     # what an autopilot's first heartbeat after its boot looks like (disarmed, its
@@ -1420,7 +1292,7 @@ class VehicleControl:
     def _configure(self, vs: VehicleState, now: float) -> None:
         """Toward GUIDED and armed: observe, and command only a vehicle the service
         controls while the mission runs (a ground station's choice stands otherwise)."""
-        if vs.failsafe_wait is not None and not self._judge_failsafe_wait(vs):
+        if vs.failsafe.wait is not None and not self.failsafe_watch.judge_wait(vs):
             return   # the vehicle's words of its failsafe may still come
         if not vs.clock_checked or self.input_behind or vs.catching_up:
             return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up (also on its frames)
@@ -1453,40 +1325,11 @@ class VehicleControl:
             self.counters["command.arm"] += 1
             self._send_command(vs, Arm(True))
 
-    def _failsafe_evidence(self, vs: VehicleState) -> tuple[bool | None, str]:
-        """:meth:`VehicleState.failsafe_evidence` with the service's id and its reads left."""
-        return vs.failsafe_evidence(self.config.heartbeat_timeout, self.config.system_id, vs.param_reads < PARAM_READS)
-
-    def _judge_failsafe_wait(self, vs: VehicleState) -> bool:
-        """Judge a failsafe's mode awaiting the vehicle's words (:attr:`VehicleState.failsafe_wait`)
-        on what has been heard (:meth:`VehicleState.failsafe_evidence`): its GCS failsafe said
-        in time, the service's again (configured as after any outage); a station heard, another
-        failsafe named, or an input of the vehicle taken that arrived after the wait's end with
-        no word: its operator's. True once judged (then configure it); False while it still waits."""
-        reason, due = vs.failsafe_wait
-        said, why_not = self._failsafe_evidence(vs)
-        if said and vs.gcs_failsafe_said <= due:
-            vs.failsafe_wait, vs.failsafe_taken = None, vs.back_wall
-            self.counters["vehicle.own_failsafe_said"] += 1
-            log.info("vehicle %d said its GCS failsafe for the service's lost link: taken back "
-                     "(auto_resume_after_own_failsafe)", vs.vehicle)
-            return True
-        if said is None and vs.arrived_last <= due:
-            return False
-        vs.failsafe_wait = None
-        if said is not False:
-            self.counters["vehicle.failsafe_unsaid"] += 1
-        self._operator_takeover(vs, reason + (why_not or NO_FAILSAFE_WORDS))
-        return True
-
     def end_failsafe_wait(self, vs: VehicleState, now: float, reason: str) -> None:
         """The operator hands ``vs`` to the service while its failsafe's words are awaited
-        (:attr:`VehicleState.failsafe_wait`; a resume naming it): the wait ends as if they had
+        (:attr:`FailsafeFacts.wait`; a resume naming it): the wait ends as if they had
         come (nothing is left to judge), counted, and the vehicle is configured (GUIDED, armed)."""
-        vs.failsafe_wait, vs.failsafe_taken = None, vs.back_wall
-        self.counters["vehicle.failsafe_wait_resumed"] += 1
-        log.info("vehicle %d: %s while the words of its failsafe were awaited: the service's, configured again",
-                 vs.vehicle, reason)
+        self.failsafe_watch.end_wait(vs, reason)
         vs.last_command_wall, vs.configure_commands = -math.inf, 0
         if vs.link == Link.CONFIGURING:
             self._configure(vs, now)
@@ -1652,7 +1495,7 @@ class VehicleControl:
         # is the service's to act on), nor its words (its failsafe's or a human's)
         held = [vs for vs in self.vehicles.values()
                 if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING)
-                and vs.boot_like is None and vs.failsafe_wait is None]
+                and vs.boot_like is None and vs.failsafe.wait is None]
         why = f"on_complete {action}: {reason}"
         if held:   # one transaction for them all, before any is sent
             self.journal.append_many([("control", vs.vehicle, self._own_fact(vs, cmd, why)) for vs in held])
@@ -1751,12 +1594,12 @@ class VehicleControl:
         sample now)."""
         if vs.control == Control.OPERATOR:
             # an operator's: nothing to wait for
-            vs.report_gate, vs.ack_unexplained, vs.failsafe_wait = None, None, None
+            vs.report_gate, vs.ack_unexplained, vs.failsafe.wait = None, None, None
             return
         since = vs.newest_time if since is None else since
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason,
                                         **vs.takeover_fact(since)}, vehicle=vs.vehicle)
-        vs.report_gate, vs.ack_unexplained, vs.failsafe_wait = None, None, None
+        vs.report_gate, vs.ack_unexplained, vs.failsafe.wait = None, None, None
         vs.taken_over(reason, since)
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1

@@ -34,7 +34,7 @@ from robustloc.bridges.router import UdpRouter
 from robustloc.bridges.zenoh_session import declare_bearing_publisher
 from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
 from robustloc.service.daemon import Service
-from robustloc.service.vehicles import NOT_RESUMED
+from robustloc.service.failsafe_watch import NOT_RESUMED
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
@@ -250,7 +250,7 @@ def test_a_gcs_failsafe_watching_the_stations_heartbeat_is_not_the_services(tmp_
             rig.sitl.start()
             assert rig.station.wait_heartbeat(timeout=10)   # (its link's address, for the station's heartbeat)
             vs = svc.core.vehicles[1]
-            assert wait_until(lambda: (vs.failsafe_station, vs.failsafe_action) == (255, 2), 30), vs
+            assert wait_until(lambda: (vs.failsafe.station, vs.failsafe.action) == (255, 2), 30), vs
             assert wait_until(lambda: rig.sitl.rover.gcs_last_seen is not None, 10)
             _faded_until_lost(rig, svc)
             beat.beating.clear()
@@ -260,7 +260,7 @@ def test_a_gcs_failsafe_watching_the_stations_heartbeat_is_not_the_services(tmp_
             beat.beating.set()
             _paused_with(rig, svc, "its GCS failsafe watches system 255 (SYSID_MYGCS), not the service's "
                                    f"{SERVICE_SYSTEM_ID}: another station's link")
-            assert vs.gcs_failsafe_said is not None and svc.core.counters["mavlink.STATUSTEXT"] > statustexts
+            assert vs.failsafe.gcs_said is not None and svc.core.counters["mavlink.STATUSTEXT"] > statustexts
             assert not rig.sitl.state().failsafe   # cleared by the station's heartbeat
     finally:
         beat.close()
@@ -278,7 +278,7 @@ def test_a_mode_its_fs_action_does_not_enter_was_a_humans_during_the_outage(tmp_
             rig.sitl.start()
             assert rig.station.wait_heartbeat(timeout=10)
             vs = svc.core.vehicles[1]
-            assert wait_until(lambda: (vs.failsafe_station, vs.failsafe_action) == (SERVICE_SYSTEM_ID, 2), 30), vs
+            assert wait_until(lambda: (vs.failsafe.station, vs.failsafe.action) == (SERVICE_SYSTEM_ID, 2), 30), vs
             assert svc.core.counters["command.param_read"] == 2   # answered at once: SYSID_MYGCS, FS_ACTION
             _faded_until_lost(rig, svc)
             assert wait_until(lambda: rig.sitl.state().failsafe and rig.sitl.state().mode == HOLD, 10)
@@ -286,6 +286,6 @@ def test_a_mode_its_fs_action_does_not_enter_was_a_humans_during_the_outage(tmp_
             assert rig.sitl.state().mode == RTL
             rig.hop.restore()
             _paused_with(rig, svc, "RTL (11) is not what its FS_ACTION 2 enters: changed by a human")
-            assert vs.gcs_failsafe_said is not None
+            assert vs.failsafe.gcs_said is not None
     finally:
         rig.close()

@@ -13,7 +13,9 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from robustloc.bridges.autopilot import GUIDED, HOLD, RTL, Mode
-from robustloc.service.vehicles import NO_FAILSAFE_WORDS, NOT_RESUMED, PARAM_READS, VehicleState, failsafe_words
+from robustloc.service.failsafe_watch import (
+    NO_FAILSAFE_WORDS, NOT_RESUMED, PARAM_READS, FailsafeFacts, failsafe_evidence, failsafe_setup, failsafe_words)
+from robustloc.service.vehicles import VehicleState
 from test_faults_reboot import Rovers
 
 LEFT = "left GUIDED/armed (mode 4, armed True) without a command of the service while its link was lost"
@@ -43,9 +45,9 @@ def test_which_words_are_a_gcs_failsafes(text, said):
 ])
 def test_the_evidence_of_a_failsafe_for_the_services_link(station, other, gcs, after_restart, want):
     vs = VehicleState(1, lost_heard=None if after_restart else 100.0, back_after_restart=after_restart,
-                      station_heard=station, other_failsafe_said=other, gcs_failsafe_said=gcs, mode=HOLD,
-                      failsafe_station=245, failsafe_action=2)
-    said, why = vs.failsafe_evidence(margin=3.0, system_id=245, reads_left=False)
+                      station_heard=station, mode=HOLD,
+                      failsafe=FailsafeFacts(other_said=other, gcs_said=gcs, station=245, action=2))
+    said, why = failsafe_evidence(vs, margin=3.0, system_id=245, reads_left=False)
     assert said is want
     assert bool(why) == (want is False)
     if station is not None and want is False:
@@ -101,10 +103,10 @@ def test_its_gcs_failsafe_said_is_taken_back(tmp_path, when):
         _back(rig, HOLD, 1.0)
         assert vs.control == "service"
         if when == "after":
-            assert vs.failsafe_wait is not None and rig.out.sent[n:] == []   # nothing while it waits
+            assert vs.failsafe.wait is not None and rig.out.sent[n:] == []   # nothing while it waits
             assert rig.core.counters["vehicle.failsafe_words_awaited"] == 1
             _say(rig, "GCS Failsafe Cleared")
-            assert vs.failsafe_wait is None and rig.core.counters["vehicle.own_failsafe_said"] == 1
+            assert vs.failsafe.wait is None and rig.core.counters["vehicle.own_failsafe_said"] == 1
         _back(rig, HOLD, 2.0)
         assert vs.control == "service" and GUIDED in _set_modes(rig, n)
         assert rig.core.counters["vehicle.paused_by_operator"] == 0
@@ -119,9 +121,9 @@ def test_no_word_of_a_failsafe_is_a_humans_hold(tmp_path):
     try:
         vs, n = rig.core.vehicles[1], len(rig.out.sent)
         _back(rig, HOLD, rig.config.heartbeat_timeout)
-        assert vs.control == "service" and vs.failsafe_wait is not None
+        assert vs.control == "service" and vs.failsafe.wait is not None
         _back(rig, HOLD, 1.0)
-        assert vs.control == "paused-by-operator" and vs.failsafe_wait is None
+        assert vs.control == "paused-by-operator" and vs.failsafe.wait is None
         assert vs.control_reason == LEFT + NOT_RESUMED + NO_FAILSAFE_WORDS, vs.control_reason
         assert rig.core.counters["vehicle.failsafe_unsaid"] == 1
         health = rig.core.health(worker_alive=True)
@@ -161,7 +163,7 @@ def test_what_follows_while_its_words_are_awaited_can_make_it_the_humans(tmp_pat
     try:
         vs, n = rig.core.vehicles[1], len(rig.out.sent)
         _back(rig, HOLD, 1.0)
-        assert vs.failsafe_wait is not None
+        assert vs.failsafe.wait is not None
         if then == "throttle":
             _say(rig, "Throttle Failsafe")
             want = 'its own words name another failsafe ("Throttle Failsafe"), not the GCS failsafe of the ' \
@@ -186,8 +188,8 @@ def test_off_by_default_a_failsafe_said_is_still_the_operators(tmp_path):
         _back(rig, HOLD, 0.5)
         assert vs.control == "paused-by-operator" and vs.control_reason == LEFT, vs.control_reason
         assert rig.core.health(worker_alive=True)["not_resumed"] == {}
-        assert rig.core.counters["vehicle.failsafe_words_awaited"] == 0 and vs.failsafe_wait is None
-        assert math.isfinite(vs.gcs_failsafe_said)
+        assert rig.core.counters["vehicle.failsafe_words_awaited"] == 0 and vs.failsafe.wait is None
+        assert math.isfinite(vs.failsafe.gcs_said)
     finally:
         rig.journal.close()
 
@@ -233,13 +235,13 @@ def test_a_resume_of_the_vehicle_while_its_words_are_awaited_hands_it_to_the_ser
     try:
         vs, n = rig.core.vehicles[1], len(rig.out.sent)
         _back(rig, HOLD, 1.0)
-        assert vs.failsafe_wait is not None and rig.out.sent[n:] == []
+        assert vs.failsafe.wait is not None and rig.out.sent[n:] == []
         mission = rig.core.request("mission", b'{"command": "resume"}')
         assert mission["ok"] and mission["mission"]["note"] == "already running", mission
-        assert vs.failsafe_wait is not None and rig.out.sent[n:] == []
+        assert vs.failsafe.wait is not None and rig.out.sent[n:] == []
         reply = rig.core.request("mission", b'{"command": "resume", "vehicle": 1}')
         assert reply["ok"] and "note" not in reply["mission"], reply
-        assert vs.failsafe_wait is None and GUIDED in _set_modes(rig, n)
+        assert vs.failsafe.wait is None and GUIDED in _set_modes(rig, n)
         assert rig.core.counters["vehicle.failsafe_wait_resumed"] == 1
         _back(rig, HOLD, rig.config.heartbeat_timeout + 1.0)   # past the wait's end, no word
         assert vs.control == "service", vs.control_reason
@@ -266,8 +268,8 @@ def test_a_resume_of_the_vehicle_while_its_words_are_awaited_hands_it_to_the_ser
     (245, None, HOLD, False, False, "its FS_ACTION not known (PARAM_REQUEST_READ unanswered)"),
 ])
 def test_its_failsafe_parameters_decide_whose_link_and_which_mode(station, action, mode, reads_left, want, why):
-    vs = VehicleState(1, mode=mode, failsafe_station=station, failsafe_action=action)
-    assert vs.failsafe_setup(245, reads_left) == (want, why)
+    vs = VehicleState(1, mode=mode, failsafe=FailsafeFacts(station=station, action=action))
+    assert failsafe_setup(vs, 245, reads_left) == (want, why)
 
 
 def test_a_failsafe_watching_another_stations_heartbeat_is_the_humans(tmp_path):
@@ -278,7 +280,7 @@ def test_a_failsafe_watching_another_stations_heartbeat_is_the_humans(tmp_path):
     try:
         rig = _lost_from(rig)
         vs, n = rig.core.vehicles[1], len(rig.out.sent)
-        assert (vs.failsafe_station, vs.failsafe_action) == (255, 2)
+        assert (vs.failsafe.station, vs.failsafe.action) == (255, 2)
         _say(rig, "GCS Failsafe")
         _back(rig, HOLD, 1.0)
         want = "its GCS failsafe watches system 255 (SYSID_MYGCS), not the service's 245: another station's link"
@@ -327,15 +329,15 @@ def test_a_param_value_that_is_no_value_of_it_is_refused(tmp_path):
     rig = _lost(tmp_path)
     try:
         vs = rig.core.vehicles[1]
-        assert (vs.failsafe_station, vs.failsafe_action) == (245, 2)
+        assert (vs.failsafe.station, vs.failsafe.action) == (245, 2)
         rejected = rig.core.counters["rejected.mavlink"]
         for name, value in (("SYSID_MYGCS", 300.0), ("SYSID_MYGCS", 2.5), ("FS_ACTION", math.nan),
                             ("SYSID_MYGCS", 0.0)):
             rig.msg(1, rig.mav[1].param_value_encode(name.encode(), value, mavlink2.MAV_PARAM_TYPE_INT16, 2, 0))
-        assert (vs.failsafe_station, vs.failsafe_action) == (245, 2)
+        assert (vs.failsafe.station, vs.failsafe.action) == (245, 2)
         assert rig.core.counters["rejected.mavlink"] == rejected + 4
         rig.msg(1, rig.mav[1].param_value_encode(b"SYSID_MYGCS", 255.0, mavlink2.MAV_PARAM_TYPE_INT16, 2, 0))
-        assert vs.failsafe_station == 255   # a station's PARAM_SET of it, answered on every link
+        assert vs.failsafe.station == 255   # a station's PARAM_SET of it, answered on every link
     finally:
         rig.journal.close()
 

@@ -259,7 +259,7 @@ def test_the_own_failsafe_window_counts_from_the_heartbeats_arrivals_not_from_a_
         m = rig.mav[1].statustext_encode(mavlink2.MAV_SEVERITY_INFO, b"GCS Failsafe Cleared")
         rig.core.handle_mavlink(1, _frame(rig, 1, m), rig.now, arrived=hold_at + 0.1)
         assert (vs.control == "service") == own, (vs.control, vs.control_reason, vs.back_wall, t0)
-        assert vs.failsafe_wait is None
+        assert vs.failsafe.wait is None
         if not own:
             # no longer "while its link was lost": the link had been back for longer than the window
             assert vs.control_reason == "left GUIDED/armed (mode 4, armed True) without a command of the service", \
