@@ -631,6 +631,37 @@ class VehicleControl:
             vs.commands_unanswered += 1
         self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd, self.config.autopilot_component))
 
+    def _on_command_ack(self, vs: VehicleState, ack: CommandAck, now: float, arrived: float) -> None:
+        """A COMMAND_ACK of its autopilot, taken at ``now``, that arrived at ``arrived`` (clock s).
+        One to another system answers a ground station's command on a link the service hears
+        (one that drives the vehicle, accepted, is a takeover); one to the service answers its
+        commands, whatever it says (``commands_unanswered`` from 0), and goes to the request it
+        answers (the origin's, the telemetry rate's); a refusal of any other is named, and one
+        of its own HOLD (or disarm) is no longer expected."""
+        if ack.for_other_than(self.config.system_id):
+            # another ground station's command, answered on a link the service hears
+            self.counters["mavlink.ack_for_other"] += 1
+            if ack.accepted and ack.command in TAKEOVER_COMMANDS:
+                vs.station_heard = (ack.target_system, arrived)
+                self._taken_by_station(vs, f"system {ack.target_system} commanded it "
+                                           f"({autopilot.command_name(ack.command)}, accepted)")
+            return
+        vs.commands_unanswered = 0   # it answers the service's commands (whatever it answered)
+        if ack.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
+            # the answer to the service's own request for the origin (:meth:`ask_origins`);
+            # any other (a ground station's) is an ack like the rest
+            vs.origin_asked = False
+            self.counters[f"vehicle.request_message_{'accepted' if ack.accepted else 'refused'}"] += 1
+            if not ack.accepted:
+                self.reject("mavlink", f"vehicle {vs.vehicle} refused the request for its GPS_GLOBAL_ORIGIN: "
+                                       f"result {ack.result}")
+        elif ack.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.telemetry_rates.on_ack(vs, ack, now)
+        elif not ack.accepted:
+            if vs.own_change is not None and ack.command in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM):
+                vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
+            self.reject("mavlink", f"vehicle {vs.vehicle} refused command {ack.command}: result {ack.result}")
+
     def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False,
                        arrived: float | None = None) -> None:
         """A parsed MAVLink message from ``vehicle``'s link: counted by type, then its
@@ -693,29 +724,7 @@ class VehicleControl:
         elif isinstance(tm, GlobalOrigin):
             self._on_origin(vs, tm)
         elif isinstance(tm, CommandAck):
-            if not tm.for_other_than(self.config.system_id):
-                vs.commands_unanswered = 0   # it answers the service's commands (whatever it answered)
-            if tm.for_other_than(self.config.system_id):
-                # another ground station's command, answered on a link the service hears
-                self.counters["mavlink.ack_for_other"] += 1
-                if tm.accepted and tm.command in TAKEOVER_COMMANDS:
-                    vs.station_heard = (tm.target_system, arrived)
-                    self._taken_by_station(vs, f"system {tm.target_system} commanded it "
-                                               f"({autopilot.command_name(tm.command)}, accepted)")
-            elif tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
-                # the answer to the service's own request for the origin (:meth:`ask_origins`);
-                # any other (a ground station's) is an ack like the rest
-                vs.origin_asked = False
-                self.counters[f"vehicle.request_message_{'accepted' if tm.accepted else 'refused'}"] += 1
-                if not tm.accepted:
-                    self.reject("mavlink", f"vehicle {vehicle} refused the request for its GPS_GLOBAL_ORIGIN: "
-                                           f"result {tm.result}")
-            elif tm.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-                self.telemetry_rates.on_ack(vs, tm, now)
-            elif not tm.accepted:
-                if vs.own_change is not None and tm.command in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM):
-                    vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
-                self.reject("mavlink", f"vehicle {vehicle} refused command {tm.command}: result {tm.result}")
+            self._on_command_ack(vs, tm, now, arrived)
         elif isinstance(tm, ReportedTarget):
             self._on_reported_target(vs, tm, now, arrived)
         elif isinstance(tm, MissionRequest):
