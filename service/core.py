@@ -618,10 +618,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             self._release_held(vs, now)
             if vs.link != Link.READY or self.mission != Mission.RUNNING or self.input_behind:
                 continue
-            if vs.report_gate is not None:
+            if vs.reports.gate is not None:
                 # after an outage, its reported destination before any target (_send_target): no
-                # arrival or bearing timeout meanwhile; when the wait ends without a report, _report_gate_open decides
-                if not self._report_gate_open(vs, now):
+                # arrival or bearing timeout meanwhile; when the wait ends without a report, DestinationWatch.gate_open decides
+                if not self.destination_watch.gate_open(vs, now):
                     continue
                 if vs.resume_pending:
                     self._retry_withheld(vs, now)

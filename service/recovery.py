@@ -312,10 +312,10 @@ class Recovery:
                 vs.target, vs.heading = tuple(p["target"][:2]), p["heading"]
                 # the vehicle's reported destination after the restart is judged against the
                 # last two (the last may not have been sent: the one before stands then)
-                vs.expect_target(*vs.target, self.clock())
-                while len(vs.own_targets) > 2:
-                    vs.own_targets.popleft()
-                vs.target_shown = True
+                vs.reports.expect(*vs.target, self.clock())
+                while len(vs.reports.own) > 2:
+                    vs.reports.own.popleft()
+                vs.reports.shown = True
                 vs.phase, vs.plan_time = Phase.MOVING, float(p["time"])
                 vs.count_plan()
                 last_plans[v] = p   # made a Plan once, after the replay: only the last is kept
@@ -485,7 +485,7 @@ class Recovery:
             finally:
                 vs.telemetry.clear()   # live telemetry only from the vehicle
             vs.plan_time = plan.time
-            vs.expect_target(*vs.target, self.clock())   # the dead service may have sent it
+            vs.reports.expect(*vs.target, self.clock())   # the dead service may have sent it
             plans.append((plan, journaled_plan(plan)))
         if plans:
             self.journal.append_many([("plan", p.vehicle, d) for p, d in plans])

@@ -96,6 +96,7 @@ from robustloc.graphs.archive import HOT_ROWS, Rows
 from robustloc.scenario_files import float32_problem
 from robustloc.service.failsafe_watch import (
     CHANGED_BEFORE_WORDS, NOT_RESUMED, FailsafeFacts, FailsafeWatch)
+from robustloc.service.target_reports import DestinationWatch, TargetReports
 from robustloc.service.telemetry_rates import RateRequests, TelemetryRates, median_gap
 
 log = logging.getLogger(__name__)
@@ -141,13 +142,6 @@ ATTITUDE_GRACE = 2.0
 ATTITUDE_WALL_GRACE = 10.0
 #: two vehicles' EKF origins further apart than this (m) put their local frames apart
 ORIGINS_AGREE_M = 0.05
-#: a guided target the vehicle reports is one the service sent when within this (m) of it,
-#: plus TARGET_REPORT_REL of its distance from the origin: degE7 rounds to 1.1 cm, and an
-#: autopilot's own flat-earth conversion drifts from ours by a part in 1e4 over kilometres
-TARGET_REPORT_M = 0.05
-TARGET_REPORT_REL = 1e-3
-#: the service's own targets remembered per vehicle until one it sent later is reported
-OWN_TARGETS = 64
 
 
 class Link(enum.StrEnum):
@@ -285,38 +279,15 @@ class VehicleState:
     #: the service has asked for GUIDED (SET_MODE) since a heartbeat last showed it: a change
     #: into GUIDED is then its own, and otherwise someone else's (as any other mode's)
     guided_asked: bool = False
-    #: targets (x, y m) the service sent, oldest first, from the one the vehicle last reported
-    #: on (:meth:`reports_own_target`)
-    own_targets: deque = field(default_factory=lambda: deque(maxlen=OWN_TARGETS))
-    own_target_wall: float | None = None   # wall s the first of them was sent
-    target_shown: bool = False       # a report has shown one of them
-    #: clock s (of arrivals, the transport's stamps) until which no target is sent, waiting for
-    #: the vehicle to report its destination (after an outage: its link lost, or the service
-    #: down, in GUIDED the whole time): one the service did not send is an operator's "fly to
-    #: here" made meanwhile, which a target sent first would overwrite unseen; it ends once an
-    #: input of the vehicle that arrived after it is taken (:attr:`arrived_last`: a report that
-    #: arrived before it has been taken by then, whenever a stalled worker took them); None: no
-    #: wait (also once the vehicle leaves GUIDED/armed or is its operator's: its next GUIDED is
-    #: judged by that mode change)
-    report_gate: float | None = None
+    #: the targets the service sent it and the destinations it reported, the report gate
+    #: (:class:`~robustloc.service.target_reports.DestinationWatch`)
+    reports: TargetReports = field(default_factory=TargetReports)
     #: clock s the newest message of its autopilot the service took arrived (the transport's stamp)
     arrived_last: float = -math.inf
     #: s: the longest its autopilot was quiet (no message of it arrived) since its last
     #: heartbeat, to the message being taken: a silence of every message, not one heartbeat
     #: lost beside its telemetry, may be a boot
     quiet_longest: float = 0.0
-    #: clock s the vehicle's latest reported destination (POSITION_TARGET_*) arrived, None: none
-    #: since the service heard it (its SRn_EXT_STAT may be 0); against :attr:`back_wall`
-    report_wall: float | None = None
-    #: the vehicle had reported a destination before the outage the gate waits after: it streams
-    #: them, so none at all once it is back means it has none (its GUIDED was entered again)
-    gate_expects_report: bool = False
-    #: system -> arrival (clock s) of the vehicle's last MISSION_REQUEST to it
-    mission_requests: dict = field(default_factory=dict)
-    #: (station, arrival clock s) of an accepted MISSION_ACK to another station that followed
-    #: no MISSION_REQUEST (a guided waypoint, or a clear of the plan) while the vehicle
-    #: reports its destination: the next report tells which (:meth:`VehicleControl._on_mission_ack`)
-    ack_unexplained: tuple[int, float] | None = None
     steps: int = 0
     last_bearing_time: float = -math.inf
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
@@ -498,31 +469,6 @@ class VehicleState:
         want = self.own_change
         return want is not None and (want[0] is None or want[0] == mode) and (want[1] is None or want[1] == armed)
 
-    def expect_target(self, x: float, y: float, now: float) -> None:
-        """The service sends the vehicle the target (x, y) m now: a report of it is its own."""
-        if not self.own_targets:
-            self.own_target_wall = now
-        if not self.own_targets or self.own_targets[-1] != (x, y):
-            self.own_targets.append((x, y))
-
-    def forget_targets(self) -> None:
-        """The vehicle's destination is no longer the service's (an operator had it): the
-        next target sent starts the list again."""
-        self.own_targets.clear()
-        self.own_target_wall, self.target_shown = None, False
-
-    def reports_own_target(self, x: float, y: float) -> bool:
-        """A reported destination (x, y) m is one of the service's targets (TARGET_REPORT_M);
-        the ones sent before it are forgotten (the vehicle has gone past them)."""
-        for i in range(len(self.own_targets) - 1, -1, -1):
-            tx, ty = self.own_targets[i]
-            if math.hypot(x - tx, y - ty) <= TARGET_REPORT_M + TARGET_REPORT_REL * math.hypot(tx, ty):
-                for _ in range(i):
-                    self.own_targets.popleft()
-                self.target_shown = True
-                return True
-        return False
-
     def seen(self, key: tuple) -> float | None:
         """The azimuth accepted under ``key``, or None."""
         hit = self.accepted.get(hash(key))
@@ -611,12 +557,14 @@ class VehicleControl:
     """The link and mission controller (mixed into ServiceCore; uses its vehicles,
     journal, estimator, outputs and encoder). Its parts, each with the state it alone uses:
     :attr:`telemetry_rates` (:class:`~robustloc.service.telemetry_rates.TelemetryRates`),
-    :attr:`failsafe_watch` (:class:`~robustloc.service.failsafe_watch.FailsafeWatch`)."""
+    :attr:`failsafe_watch` (:class:`~robustloc.service.failsafe_watch.FailsafeWatch`),
+    :attr:`destination_watch` (:class:`~robustloc.service.target_reports.DestinationWatch`)."""
 
     def _start_vehicle_control(self) -> None:
         """Make the parts (before anything is restored or handled)."""
         self.telemetry_rates = TelemetryRates(self)
         self.failsafe_watch = FailsafeWatch(self)
+        self.destination_watch = DestinationWatch(self)
 
     def heard_at(self, vs: VehicleState) -> float | None:
         """Clock s the vehicle's autopilot's heartbeat last arrived: the transport's stamp
@@ -726,12 +674,14 @@ class VehicleControl:
         elif isinstance(tm, CommandAck):
             self._on_command_ack(vs, tm, now, arrived)
         elif isinstance(tm, ReportedTarget):
-            self._on_reported_target(vs, tm, now, arrived)
+            self.destination_watch.on_reported_target(vs, tm, now, arrived)
         elif isinstance(tm, MissionRequest):
-            if tm.target_system in vs.mission_requests or len(vs.mission_requests) < MAX_OTHER_SYSTEMS:
-                vs.mission_requests[tm.target_system] = arrived
+            # a mission upload to another system: the MISSION_ACK that ends it is no takeover
+            requests = vs.reports.mission_requests
+            if tm.target_system in requests or len(requests) < MAX_OTHER_SYSTEMS:
+                requests[tm.target_system] = arrived
         elif isinstance(tm, MissionAck):
-            self._on_mission_ack(vs, tm, arrived)
+            self.destination_watch.on_mission_ack(vs, tm, arrived)
         elif isinstance(tm, SystemTime):
             if tm.unix > 0 and math.isfinite(tm.unix):
                 # time_boot_ms is floored to the ms, so every sample's unix - boot is at or
@@ -818,85 +768,6 @@ class VehicleControl:
         self.counters["mavlink.other_station_command"] += 1
         vs.station_heard = (msg.get_srcSystem(), self.clock())   # also while its link is lost
         self._taken_by_station(vs, f"system {msg.get_srcSystem()} sent it {what}")
-
-    def _on_mission_ack(self, vs: VehicleState, ack: MissionAck, now: float) -> None:
-        """A MISSION_ACK the vehicle sent another system, arrived at ``now`` (clock s; its
-        MISSION_REQUESTs' arrivals are kept). The ack that ends a mission upload follows the
-        vehicle's MISSION_REQUESTs to that station and is no takeover (AUTO, to fly it, shows
-        in the heartbeat). One accepted with no request before it answers either a guided
-        waypoint ("fly to here": MISSION_ITEM_INT current = 2, as MAVProxy, Mission Planner
-        and QGroundControl send it over their own link), a takeover, or a clear of the plan
-        (MISSION_CLEAR_ALL, MAVProxy's ``wp clear``; a MISSION_COUNT of 0), which changes
-        nothing the vehicle does in GUIDED. While it reports its destination (GUIDED, a report
-        within ``heartbeat_timeout`` s) the next report tells them apart: no target is sent
-        until it comes (the report gate), an operator's destination is a takeover, the
-        service's own a clear (:meth:`_on_reported_target`); no report in time is a takeover
-        (:meth:`_report_gate_open`). Without reports to tell, it is a takeover at once: where
-        it is not known, the human wins."""
-        if not ack.for_other_than(self.config.system_id) or not ack.accepted \
-                or ack.mission_type != M.MAV_MISSION_TYPE_MISSION:
-            return
-        self.counters["mavlink.mission_ack_for_other"] += 1
-        asked = vs.mission_requests.pop(ack.target_system, None)
-        if asked is not None and now - asked <= self.config.heartbeat_timeout:
-            return
-        vs.station_heard = (ack.target_system, now)   # a guided waypoint, or a clear: a station at it
-        if self.config.target_reports and self._watching(vs) and vs.mode == GUIDED and vs.own_targets \
-                and vs.report_wall is not None and now - vs.report_wall <= self.config.heartbeat_timeout:
-            vs.ack_unexplained = (ack.target_system, now)
-            vs.report_gate = max(vs.report_gate or -math.inf, now + self.config.heartbeat_timeout)
-            self.counters["vehicle.mission_ack_unexplained"] += 1
-            return
-        self._taken_by_station(vs, f"system {ack.target_system} gave it a guided waypoint (MISSION_ACK accepted)")
-
-    def _on_reported_target(self, vs: VehicleState, rt: ReportedTarget, now: float, arrived: float) -> None:
-        """The destination the vehicle reports in GUIDED (ArduPilot Rover streams
-        POSITION_TARGET_GLOBAL_INT in its extended-status group): one the service did not
-        send is an operator's "fly to here" over a link the service does not hear
-        (SET_POSITION_TARGET_*, DO_REPOSITION, a guided waypoint), a takeover. The service's
-        own targets are expected (:meth:`VehicleState.reports_own_target`): re-sends, the
-        previous one until the next is taken, and before a report has shown one of them
-        (at the start, after a resume) whatever the vehicle had, for ``heartbeat_timeout`` s
-        after the first was sent. Judged only while the service drives it in GUIDED and has
-        sent it a target; a geodetic report waits for the vehicle's EKF origin. ``arrived``: clock s
-        the report arrived (:attr:`VehicleState.report_wall`)."""
-        if not self.config.target_reports:
-            return
-        vs.report_wall = arrived
-        if not self._watching(vs) or vs.mode != GUIDED or not vs.own_targets:
-            return
-        if rt.geodetic:
-            if vs.origin is None:
-                self.counters["vehicle.target_report_unplaced"] += 1
-                return
-            x, y = geodetic_to_local(rt.a, rt.b, vs.origin[0], vs.origin[1])
-        else:
-            x, y = rt.a, rt.b
-        if not (math.isfinite(x) and math.isfinite(y)):
-            self.reject("mavlink", f"vehicle {vs.vehicle} reported a target that is not finite", publish=False)
-            return
-        if vs.ack_unexplained is not None:   # the first report since a MISSION_ACK no request explains
-            station, vs.ack_unexplained = vs.ack_unexplained[0], None
-            if not vs.reports_own_target(x, y):
-                self._taken_by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted): it "
-                                           f"reports a guided target ({x:.2f}, {y:.2f}) m the service did not send")
-                return
-            # its destination is still the service's: the ack was a clear of its plan (or an
-            # upload of no items), the operator's to make; the vehicle stays the service's
-            self.counters["vehicle.mission_ack_no_waypoint"] += 1
-            log.info("vehicle %d: system %d changed its mission (MISSION_ACK accepted), its destination is still the "
-                     "service's: no takeover", vs.vehicle, station)
-        if vs.reports_own_target(x, y):
-            if vs.report_gate is not None:   # its destination is the service's: targets may go again
-                vs.report_gate = None
-                self._retry_withheld(vs, now)
-            return
-        if not vs.target_shown and self._waited(vs.own_target_wall, now) <= self.config.heartbeat_timeout:
-            self.counters["vehicle.target_report_before_own"] += 1
-            return   # the service's first target may not have reached it yet
-        ox, oy = vs.own_targets[-1]
-        self._taken_by_station(vs, f"it reports a guided target ({x:.2f}, {y:.2f}) m the service did not send "
-                                   f"(its own: ({ox:.2f}, {oy:.2f}) m)")
 
     def _taken_by_station(self, vs: VehicleState, reason: str) -> None:
         """Another ground station drove ``vs``: paused by its operator, if the service drives it."""
@@ -1024,11 +895,11 @@ class VehicleControl:
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed
-        if vs.report_gate is not None and not guided:
+        if vs.reports.gate is not None and not guided:
             # out of GUIDED/armed, the wait for its reported destination has nothing left to
             # tell: the next GUIDED is judged by its mode change (the service's own or an
             # operator's), and Rover enters GUIDED with no destination to report
-            vs.report_gate, vs.ack_unexplained = None, None
+            vs.reports.stop_waiting()
         # the change the service commanded itself (a stop's HOLD, a hold for bearings): only
         # the part it commanded (a HOLD is its own, a disarm with it is not)
         own_mode, own_disarm = False, False
@@ -1063,13 +934,9 @@ class VehicleControl:
             vs.link = Link.CONFIGURING
             if back or restored:   # the service's link to it was down: lost, or the service was
                 vs.back_wall, vs.back_after_restart = arrived, restored
-                if self.config.target_reports and vs.own_targets and guided and vs.control == Control.SERVICE:
+                if guided and vs.control == Control.SERVICE:
                     # its destination may be an operator's now: seen before any target is sent
-                    vs.report_gate = arrived + self.config.heartbeat_timeout
-                    vs.gate_expects_report = vs.report_wall is not None
-                    self.counters["vehicle.target_report_awaited"] += 1
-                    if vs.origin is None:   # a geodetic report is placed through its EKF origin: ask now
-                        vs.origin_wall = now - self.config.command_retry
+                    self.destination_watch.await_report(vs, arrived, now)
             elif vs.armed and vs.mode not in (GUIDED, autopilot.Mode.INITIALISING):
                 # armed in a pilot's mode when first heard, and not by the service (the
                 # journal shows it left it no such state): its operator's. Armed in GUIDED,
@@ -1343,40 +1210,6 @@ class VehicleControl:
         if vs.link == Link.CONFIGURING:
             self._configure(vs, now)
 
-    def _report_gate_open(self, vs: VehicleState, now: float) -> bool:
-        """No wait for the vehicle's reported destination (:attr:`VehicleState.report_gate`)
-        holds its targets back: none was set, or its time ran out without the report (then
-        it is cleared and counted, and targets go as before it). Its time runs on the
-        arrivals: it is out once an input of the vehicle that arrived after it was taken, so
-        a worker that stalled does not end it before it took a report that came in time.
-        False also when no report at all came from a vehicle that reported one before the
-        outage: then it is its operator's (``vehicle.destination_cleared``)."""
-        if vs.report_gate is None:
-            return True
-        if vs.arrived_last < vs.report_gate:
-            return False
-        vs.report_gate = None
-        if vs.ack_unexplained is not None:
-            # a MISSION_ACK no request explains, and no report since to tell a guided waypoint
-            # from a clear of the plan: the human wins
-            station, vs.ack_unexplained, vs.resume_pending = vs.ack_unexplained[0], None, False
-            self._taken_by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted; no "
-                                       "destination reported since to tell it from a clear of its plan)")
-            return False
-        if vs.gate_expects_report and (vs.report_wall is None or vs.back_wall is None
-                                       or vs.report_wall < vs.back_wall):
-            # no report at all from a vehicle that reported its destination before the outage:
-            # Rover enters GUIDED stopped, with no destination to report, so its GUIDED was
-            # entered again while the service did not hear it (a ground station's MANUAL, then
-            # GUIDED): its operator's, as that mode change would have been
-            self.counters["vehicle.destination_cleared"] += 1
-            vs.resume_pending = False
-            self._taken_by_station(vs, "it reports no destination since its link came back, having reported one "
-                                       "before: its GUIDED was entered again (a mode change) while its link was lost")
-            return False
-        self.counters["vehicle.no_target_report"] += 1   # none came (its SRn_EXT_STAT 0, or no origin)
-        return True
-
     def _retry_withheld(self, vs: VehicleState, now: float) -> None:
         """The one re-try of what :meth:`_resume_vehicle` left for later
         (:attr:`VehicleState.resume_pending`: a restored target waiting for live telemetry,
@@ -1603,12 +1436,14 @@ class VehicleControl:
         sample now)."""
         if vs.control == Control.OPERATOR:
             # an operator's: nothing to wait for
-            vs.report_gate, vs.ack_unexplained, vs.failsafe.wait = None, None, None
+            vs.reports.stop_waiting()
+            vs.failsafe.wait = None
             return
         since = vs.newest_time if since is None else since
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason,
                                         **vs.takeover_fact(since)}, vehicle=vs.vehicle)
-        vs.report_gate, vs.ack_unexplained, vs.failsafe.wait = None, None, None
+        vs.reports.stop_waiting()
+        vs.failsafe.wait = None
         vs.taken_over(reason, since)
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
@@ -1626,8 +1461,8 @@ class VehicleControl:
         log.warning("vehicle %d handed back to the service (%s): GUIDED and armed again, then planned from where "
                     "it is", vs.vehicle, reason)
         vs.handed_back()
-        vs.forget_targets()   # the operator's destination stands until the service's next target
-        vs.report_gate, vs.ack_unexplained = None, None   # a human handed it back: no wait from before overrules that
+        vs.reports.forget()   # the operator's destination stands until the service's next target
+        vs.reports.stop_waiting()   # a human handed it back: no wait from before overrules that
         self.counters["vehicle.resumed"] += 1
         self._count_blind_afresh(vs, reason)
         if vs.link == Link.READY:
@@ -1639,16 +1474,16 @@ class VehicleControl:
     def _send_target(self, vs: VehicleState, now: float, resend: bool = False) -> None:
         if vs.link != Link.READY or vs.control != Control.SERVICE or self.mission != Mission.RUNNING:
             return
-        if not self._report_gate_open(vs, now):
-            if vs.report_gate is not None:
-                # after an outage: its reported destination first (:meth:`_on_reported_target`)
+        if not self.destination_watch.gate_open(vs, now):
+            if vs.reports.gate is not None:
+                # after an outage: its reported destination first (:meth:`DestinationWatch.on_reported_target`)
                 vs.resume_pending = True   # :meth:`_retry_withheld`
             return
         x, y = vs.target
         vs.target_wall, vs.resume_pending = now, False   # nothing left for later (_retry_withheld)
         self.counters["command.target_resent" if resend else "command.target"] += 1
         stamp = int(1000 * (vs.telemetry_time if vs.telemetry else 0.0))
-        vs.expect_target(x, y, now)
+        vs.reports.expect(x, y, now)
         # encode(GoTo(x, y, stamp))
         self.out.send(vs.vehicle, autopilot.position_target(vs.vehicle, x, y, stamp, self.config.autopilot_component))
         self.out.commands_sent()

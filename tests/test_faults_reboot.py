@@ -205,7 +205,7 @@ def test_a_rebooted_vehicle_is_never_commanded_again_and_the_other_goes_on(tmp_p
         assert (len(rig.core.est.bearings), rig.journal.count()) == before
         assert vs.link == "rebooted" and rig.sent_to(1)[n1:] == []
         # vehicle 2 goes on (its link was lost meanwhile: once it reports the service's destination)
-        assert rig.core.vehicles[2].report_gate is not None
+        assert rig.core.vehicles[2].reports.gate is not None
         rig.report(2)
         for _ in range(3):
             rig.step(2)

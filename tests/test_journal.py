@@ -732,7 +732,7 @@ def test_a_control_transition_whose_journal_write_fails_changes_nothing(tmp_path
 
         def state():
             return (core.mission, core.mission_reason, vs.control, vs.control_reason, vs.link, vs.phase,
-                    vs.target, vs.journaled_link, vs.report_gate, len(rig.out.sent),
+                    vs.target, vs.journaled_link, vs.reports.gate, len(rig.out.sent),
                     # every counter but the messages' own (counted as they come)
                     {k: n for k, n in core.counters.items() if not k.startswith("mavlink.")},
                     rig.journal.deferred)

@@ -622,7 +622,7 @@ def test_after_an_outage_no_target_goes_before_the_vehicle_reports_its_destinati
     try:
         vs, sent = rig.core.vehicles[1], _targets(rig)
         _heard(rig, 1, GUIDED, True, seconds=2.0)   # back: heartbeat and telemetry, no report yet
-        assert vs.link == "ready" and vs.report_gate is not None
+        assert vs.link == "ready" and vs.reports.gate is not None
         assert _targets(rig) == sent and rig.core.counters["vehicle.target_report_awaited"] == 1
         _report(rig, 1, 40.0, -60.0)                # the operator's destination
         assert vs.control == "paused-by-operator" and "(40.00, -60.00) m the service did not send" in \
@@ -644,10 +644,10 @@ def test_after_a_lost_link_the_service_drives_on_once_its_own_destination_is_rep
         rig.heartbeat(1)
         if reported:   # its destination is the service's own: on at once
             rig.report(1)
-            assert vs.report_gate is None
+            assert vs.reports.gate is None
         else:          # no report (SRn_EXT_STAT 0): on after heartbeat_timeout, as before
             _heard(rig, 1, GUIDED, True, seconds=rig.config.heartbeat_timeout + 1.0)
-            assert vs.report_gate is None and rig.core.counters["vehicle.no_target_report"] == 1
+            assert vs.reports.gate is None and rig.core.counters["vehicle.no_target_report"] == 1
         assert vs.control == "service"
         steps = vs.steps
         for _ in range(3):
@@ -672,7 +672,7 @@ def test_a_vehicle_that_reported_its_destination_and_reports_none_after_a_lost_l
         _lose_link(rig)
         sent = _targets(rig)
         _heard(rig, 1, GUIDED, True, seconds=1.0)
-        assert vs.report_gate is not None
+        assert vs.reports.gate is not None
         if after == "its own":
             rig.report(1)
         _heard(rig, 1, GUIDED, True, seconds=rig.config.heartbeat_timeout + 1.0)
@@ -717,7 +717,7 @@ def test_the_wait_for_a_report_after_a_lost_link_ends_by_the_arrivals_not_by_a_s
             return rig.mav[1].local_position_ned_encode(ms0 + int(1000 * dt), *rig.pos[1], 0, 0, 0, 0)
 
         rig.core.handle_mavlink(1, _frame(rig, 1, heartbeat()), t0, arrived=t0)   # back
-        assert vs.report_gate is not None and vs.gate_expects_report
+        assert vs.reports.gate is not None and vs.reports.gate_expects
         queued = [(0.2, position(0.2))]
         if reported:
             queued.append((0.5, rig.mav[1].position_target_local_ned_encode(ms0 + 500, 1, 3580, tx, ty, 0, 0, 0, 0,
@@ -727,7 +727,7 @@ def test_the_wait_for_a_report_after_a_lost_link_ends_by_the_arrivals_not_by_a_s
         rig.now = t0 + timeout + 1.5   # the worker stalled until now
         for dt, m in queued:
             if dt == timeout and not reported:   # all that arrived within the wait taken: still waiting
-                assert vs.control == "service" and _targets(rig) == sent and vs.report_gate is not None
+                assert vs.control == "service" and _targets(rig) == sent and vs.reports.gate is not None
             rig.core.handle_mavlink(1, _frame(rig, 1, m), rig.now, arrived=t0 + dt)
         rig.core.tick(rig.now)
         if reported:
@@ -756,7 +756,7 @@ def test_the_wait_for_a_report_ends_when_the_vehicle_leaves_guided_and_a_resume_
         rig.report(1)   # it streams its destination (SRn_EXT_STAT > 0)
         _lose_link(rig)
         rig.heartbeat(1, GUIDED, True)   # back: its destination first
-        assert vs.report_gate is not None and vs.gate_expects_report
+        assert vs.reports.gate is not None and vs.reports.gate_expects
         if meanwhile == "an operator took it":
             _heard(rig, 1, MANUAL, True, seconds=1.0)
             assert vs.control == "paused-by-operator"
@@ -787,7 +787,7 @@ def test_a_target_withheld_by_the_wait_goes_once_when_the_mission_resumes(tmp_pa
         rig.pos[1] = (x - 3.0, y)   # on its way: not yet at its target
         _lose_link(rig)   # (it never reported its destination: SRn_EXT_STAT 0)
         _heard(rig, 1, GUIDED, True, seconds=1.0)
-        assert vs.report_gate is not None and vs.resume_pending
+        assert vs.reports.gate is not None and vs.resume_pending
         rig.core.mission_command("pause")
         _heard(rig, 1, GUIDED, True, seconds=rig.config.heartbeat_timeout + 1.0)
         sent, resent = _targets(rig), rig.core.counters["command.target_resent"]
@@ -811,7 +811,7 @@ def test_a_mission_paused_or_stopped_while_targets_await_the_report_sends_none(t
         _lose_link(rig)
         sent = _targets(rig)
         _heard(rig, 1, GUIDED, True, seconds=1.0)   # back: the target waits for the report
-        assert vs.report_gate is not None and vs.resume_pending
+        assert vs.reports.gate is not None and vs.resume_pending
         rig.core.mission_command(command)
         _heard(rig, 1, GUIDED, True, seconds=rig.config.heartbeat_timeout + 2.0)
         assert _targets(rig) == sent, f"a target was sent while the mission is {rig.core.mission}"
@@ -836,7 +836,7 @@ def test_a_restart_after_a_target_whose_plan_was_not_yet_journaled_knows_it_as_i
         _heard(again, 1, GUIDED, True, seconds=1.0)
         _report(again, 1, float(last.x), float(last.y))
         assert vs.control == "service", vs.control_reason
-        assert vs.report_gate is None
+        assert vs.reports.gate is None
     finally:
         again.journal.close()
 

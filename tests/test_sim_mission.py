@@ -121,7 +121,7 @@ def test_mavproxys_wp_clear_beside_a_guided_mission_is_no_takeover(tmp_path):
             assert wait_until(lambda: sitl.rover.mission.present(), 10)
             # the clear is told from a guided waypoint by the rover's reported destination: first
             # the service has heard one (on a loaded machine none may have come yet after two steps)
-            assert wait_until(lambda: vs.report_wall is not None and svc.core.clock() - vs.report_wall < 1.0, 20)
+            assert wait_until(lambda: vs.reports.last is not None and svc.core.clock() - vs.reports.last < 1.0, 20)
             acks = svc.core.counters["mavlink.mission_ack_for_other"]
             _say(proc, "wp clear")
             assert wait_until(lambda: not sitl.rover.mission.items, 10), "\n".join(out.lines[-20:])
