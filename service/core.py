@@ -576,7 +576,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         """The geodetic point (lat deg, lon deg, alt m) of the world frame's (0, 0): the
         first EKF origin a vehicle sent, kept (the vehicles share one local frame, and it
         does not move) and journaled (a restart restores it), None before any has
-        (:meth:`_on_origin`)."""
+        (:meth:`OriginWatch.on_origin`)."""
         return self.world_frame_origin
 
     def tick(self, now: float) -> None:

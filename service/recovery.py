@@ -433,7 +433,7 @@ class Recovery:
             vs.restore_arrival(arrived, self.clock())
 
     def _restore_origin(self, ev: JournalEvent) -> None:
-        """A journaled world-frame origin (:meth:`VehicleControl._on_origin`): the world
+        """A journaled world-frame origin (:meth:`OriginWatch.on_origin`): the world
         frame's again, as latched then, so the restored estimate maps through it before any
         vehicle is heard. A journal of a version before these events has none: the origin is
         then learnt again from the vehicles. A vehicle reporting another one after the

@@ -120,7 +120,7 @@ class DestinationWatch:
         r.gate_expects = r.last is not None
         core.counters["vehicle.target_report_awaited"] += 1
         if vs.origin is None:   # a geodetic report is placed through its EKF origin: ask now
-            vs.origin_wall = now - core.config.command_retry
+            core.origin_watch.ask_soon(vs, now)
 
     def on_mission_ack(self, vs: VehicleState, ack: MissionAck, now: float) -> None:
         """A MISSION_ACK the vehicle sent another system, arrived at ``now`` (clock s; its

@@ -85,17 +85,16 @@ from robustloc.bridges.autopilot import (
     MissionAck,
     MissionRequest,
     ReportedTarget,
-    RequestMessage,
     SetMode,
     TAKEOVER_COMMANDS,
     StatusText,
     SystemTime,
 )
-from robustloc.bridges.geodesy import geodetic_to_local, is_geodetic_point
 from robustloc.graphs.archive import HOT_ROWS, Rows
 from robustloc.scenario_files import float32_problem
 from robustloc.service.failsafe_watch import (
     CHANGED_BEFORE_WORDS, NOT_RESUMED, FailsafeFacts, FailsafeWatch)
+from robustloc.service.origins import OriginRequests, OriginWatch
 from robustloc.service.target_reports import DestinationWatch, TargetReports
 from robustloc.service.telemetry_rates import RateRequests, TelemetryRates, median_gap
 
@@ -124,9 +123,6 @@ TWO_CLOCKS_WINDOW = 10.0
 #: s of wall time health names bearings of a vehicle lost in transit (beyond its sensor's cache),
 #: or refused for a time in a gap of its telemetry (its frames lost on the way)
 MISSED_WINDOW = 60.0
-#: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
-#: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
-ORIGIN_REQUESTS = 5
 #: GUIDED / arm commands (one per ``command_retry``) a vehicle may take without becoming
 #: ready before health says so (``vehicles_not_ready``): its pre-arm checks fail, or it
 #: ignores the commands
@@ -140,8 +136,6 @@ ATTITUDE_GRACE = 2.0
 #: position (a vehicle waiting for a target); longer than ATTITUDE_GRACE, so that input held
 #: up on the way (a stalled link, then a burst) is not taken for a missing ATTITUDE
 ATTITUDE_WALL_GRACE = 10.0
-#: two vehicles' EKF origins further apart than this (m) put their local frames apart
-ORIGINS_AGREE_M = 0.05
 
 
 class Link(enum.StrEnum):
@@ -261,9 +255,7 @@ class VehicleState:
     journaled_link: str | None = None   # the last link fact journaled of it: ready, own-change, rebooted
     unix_offset: float | None = None  # s: Unix time - boot time, from its SYSTEM_TIME
     origin: tuple[float, float, float] | None = None   # its EKF origin (lat deg, lon deg, alt m), GPS_GLOBAL_ORIGIN
-    origin_wall: float | None = None  # wall of its first heartbeat, then of the last request for the origin
-    origin_requests: int = 0
-    origin_asked: bool = False        # the service's request for the origin awaits its COMMAND_ACK
+    origin_asks: OriginRequests = field(default_factory=OriginRequests)   # (:class:`~robustloc.service.origins.OriginWatch`)
     #: its telemetry-rate requests (:class:`~robustloc.service.telemetry_rates.TelemetryRates`)
     rates: RateRequests = field(default_factory=RateRequests)
     unmapped: list = field(default_factory=list)   # Unix-stamped Bearings before the first SYSTEM_TIME
@@ -558,13 +550,15 @@ class VehicleControl:
     journal, estimator, outputs and encoder). Its parts, each with the state it alone uses:
     :attr:`telemetry_rates` (:class:`~robustloc.service.telemetry_rates.TelemetryRates`),
     :attr:`failsafe_watch` (:class:`~robustloc.service.failsafe_watch.FailsafeWatch`),
-    :attr:`destination_watch` (:class:`~robustloc.service.target_reports.DestinationWatch`)."""
+    :attr:`destination_watch` (:class:`~robustloc.service.target_reports.DestinationWatch`),
+    :attr:`origin_watch` (:class:`~robustloc.service.origins.OriginWatch`)."""
 
     def _start_vehicle_control(self) -> None:
         """Make the parts (before anything is restored or handled)."""
         self.telemetry_rates = TelemetryRates(self)
         self.failsafe_watch = FailsafeWatch(self)
         self.destination_watch = DestinationWatch(self)
+        self.origin_watch = OriginWatch(self)
 
     def heard_at(self, vs: VehicleState) -> float | None:
         """Clock s the vehicle's autopilot's heartbeat last arrived: the transport's stamp
@@ -595,14 +589,8 @@ class VehicleControl:
                                            f"({autopilot.command_name(ack.command)}, accepted)")
             return
         vs.commands_unanswered = 0   # it answers the service's commands (whatever it answered)
-        if ack.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
-            # the answer to the service's own request for the origin (:meth:`ask_origins`);
-            # any other (a ground station's) is an ack like the rest
-            vs.origin_asked = False
-            self.counters[f"vehicle.request_message_{'accepted' if ack.accepted else 'refused'}"] += 1
-            if not ack.accepted:
-                self.reject("mavlink", f"vehicle {vs.vehicle} refused the request for its GPS_GLOBAL_ORIGIN: "
-                                       f"result {ack.result}")
+        if self.origin_watch.on_request_ack(vs, ack):
+            pass   # the answer to the service's own request for the origin (:meth:`ask_origins`)
         elif ack.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             self.telemetry_rates.on_ack(vs, ack, now)
         elif not ack.accepted:
@@ -670,7 +658,7 @@ class VehicleControl:
             else:
                 self.reject("mavlink", f"vehicle {vehicle} ATTITUDE yaw {tm.yaw!r} out of range", publish=False)
         elif isinstance(tm, GlobalOrigin):
-            self._on_origin(vs, tm)
+            self.origin_watch.on_origin(vs, tm, rebooted=vs.link == Link.REBOOTED)
         elif isinstance(tm, CommandAck):
             self._on_command_ack(vs, tm, now, arrived)
         elif isinstance(tm, ReportedTarget):
@@ -777,72 +765,25 @@ class VehicleControl:
         if vs.link == Link.READY:   # no arrival timeouts or re-sends while it is someone else's
             vs.link = Link.CONFIGURING
 
-    def _on_origin(self, vs: VehicleState, o: GlobalOrigin) -> None:
-        """GPS_GLOBAL_ORIGIN: the geodetic point of the vehicle's LOCAL_NED origin. The first
-        accepted one is the world frame's (:attr:`world_frame_origin`, latched: the
-        estimator's frame does not move after it; journaled as an ``origin`` event, which a
-        restart restores, and the estimate published again through it); one from a rebooted
-        vehicle (its new EKF origin belongs to no frame the estimator has) and (0, 0) (no
-        origin) are ignored and counted; any other far from the latched (or restored) one is
-        warned about and counted."""
-        if not is_geodetic_point(o.lat, o.lon, o.alt):
-            self.reject("mavlink", f"vehicle {vs.vehicle} GPS_GLOBAL_ORIGIN ({o.lat}, {o.lon}, {o.alt}) out of range",
-                        publish=False)
-            return
-        if vs.link == Link.REBOOTED:
-            self.counters["vehicle.origin_after_reboot"] += 1
-            return
-        if o.lat == 0.0 and o.lon == 0.0:
-            # ArduPilot sends none before its EKF has an origin; zeros are an autopilot's "none"
-            self.counters["vehicle.origin_zero"] += 1
-            log.warning("vehicle %d GPS_GLOBAL_ORIGIN at (0, 0): taken as no origin", vs.vehicle)
-            return
-        origin = (o.lat, o.lon, o.alt)
-        if origin == vs.origin:
-            return
-        log.info("vehicle %d EKF origin: %.7f, %.7f, %.1f m", vs.vehicle, *origin)
-        world = self.world_frame_origin
-        if world is None:
-            # journaled before it is taken: a restart restores the frame's origin with the poses in it
-            self.journal.append("origin", {"origin": list(origin), "vehicle": vs.vehicle}, vehicle=vs.vehicle)
-            vs.origin = origin
-            self.world_frame_origin, self.world_origin_from = origin, vs.vehicle
-            # the estimate already out (a restart's restored one, or one before any origin) maps through it now,
-            # not at the next step, which a completed, paused or stopped mission never takes
-            self.publish_estimate()
-            return
-        vs.origin = origin
-        apart = math.hypot(*geodetic_to_local(o.lat, o.lon, world[0], world[1]))
-        if apart > ORIGINS_AGREE_M:
-            # each LOCAL_POSITION_NED (and each target sent back) is about its own vehicle's
-            # origin: the estimator's one world frame would mix them
-            self.counters["vehicle.origin_mismatch"] += 1
-            log.warning("vehicle %d has its EKF origin %.2f m from the world frame's (vehicle %d's%s, kept): their "
-                        "local frames differ and the estimate mixes them; give every vehicle the same origin "
-                        "(SET_GPS_GLOBAL_ORIGIN before its EKF sets one)", vs.vehicle, apart, self.world_origin_from,
-                        ", from the journal" if self.world_origin_restored else "")
+    def _may_ask(self, vs: VehicleState, failsafe_read: bool = False) -> bool:
+        """A request that changes nothing on the vehicle (for its origin, a telemetry rate, a
+        read of its failsafe's parameters) may go to ``vs``: its link is configuring, ready
+        or connected and it is the service's (never one an operator took over); and, but for
+        a failsafe read (``failsafe_read``: the parameters decide whose it is), its clock was
+        seen to go on and it is not one that may be its operator's
+        (:attr:`FailsafeFacts.wait`). Never a rebooted one."""
+        if vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) or vs.control != Control.SERVICE:
+            return False
+        return failsafe_read or (vs.failsafe.wait is None and vs.clock_checked)
 
     def ask_origins(self, now: float) -> None:
-        """Request GPS_GLOBAL_ORIGIN (MAV_CMD_REQUEST_MESSAGE 49) of each vehicle heard for
-        ``command_retry`` s without it, at most ORIGIN_REQUESTS times (the announcement at
-        its boot may have gone before the service listened). In any mission state (idle
-        before a start too: a view maps through the origin before the first plan): the
-        request only asks the vehicle to send a message, it changes nothing on it. Only of
-        a vehicle whose link is configuring, ready or connected and whose clock was seen to go on;
-        never of one an operator took over or that may be its operator's (:attr:`FailsafeFacts.wait`),
-        nor of a rebooted one (its new origin would be
-        ignored, :meth:`_on_origin`). Its COMMAND_ACK is told from a ground station's by
-        ``origin_asked``."""
+        """Request each vehicle's GPS_GLOBAL_ORIGIN (:meth:`OriginWatch.ask`) that the service
+        may ask (:meth:`_may_ask`; a rebooted one's new origin would be ignored). In any mission
+        state (idle before a start too: a view maps through the origin before the first plan):
+        the request only asks the vehicle to send a message, it changes nothing on it."""
         for vs in self.vehicles.values():
-            if vs.origin is not None or vs.origin_wall is None or vs.origin_requests >= ORIGIN_REQUESTS \
-                    or vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE or vs.failsafe.wait is not None \
-                    or not vs.clock_checked \
-                    or now - vs.origin_wall < self.config.command_retry:
-                continue
-            vs.origin_wall, vs.origin_requests, vs.origin_asked = now, vs.origin_requests + 1, True
-            self.counters["command.request_origin"] += 1
-            self._send_command(vs, RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN))
+            if self._may_ask(vs):
+                self.origin_watch.ask(vs, now)
 
     def ask_failsafe_params(self, now: float) -> None:
         """With ``auto_resume_after_own_failsafe``, read each vehicle's failsafe parameters
@@ -853,7 +794,7 @@ class VehicleControl:
         if not self.config.auto_resume_after_own_failsafe:
             return
         for vs in self.vehicles.values():
-            if vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED) and vs.control == Control.SERVICE:
+            if self._may_ask(vs, failsafe_read=True):
                 self.failsafe_watch.ask_params(vs, now)
 
     def ask_telemetry_rates(self, now: float) -> None:
@@ -865,8 +806,7 @@ class VehicleControl:
         if self.config.telemetry_rate_hz <= 0:
             return
         for vs in self.vehicles.values():
-            if vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    and vs.control == Control.SERVICE and vs.failsafe.wait is None and vs.clock_checked:
+            if self._may_ask(vs):
                 self.telemetry_rates.ask(vs, now)
 
     def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float, arrived: float) -> None:
@@ -886,8 +826,7 @@ class VehicleControl:
             # maybe its boot (all of it silent, not a heartbeat lost beside its telemetry)
             self.telemetry_rates.after_silence(vs)
         vs.hb_wall, vs.hb_heard = now, arrived
-        if vs.origin_wall is None:
-            vs.origin_wall = now
+        self.origin_watch.heard(vs, now)
         # the first heartbeat after a restart of ours is judged against what the journal says
         # the service left the vehicle in, as one after a lost link against the last one heard
         restored = vs.mode is None and vs.left_as is not None

@@ -6,6 +6,17 @@ test_failsafe_station.py drive the same parts through a real core and the SITL.
   RATE_REQUESTS times, then given up on (refused on diagnostics); its own samples at the
   rate settle a request whose answer was lost; an answer with none in flight is only
   counted; UNSUPPORTED falls back to REQUEST_DATA_STREAM; a silence measures again.
+- FailsafeWatch: the words of its GCS failsafe in time take it back, none by the wait's end
+  (or another station heard) is a takeover with why; the window after an outage is spent
+  once taken; parameter reads go ``command_retry`` s apart, the newer name after the older;
+  a value out of range changes nothing.
+- TargetReports / DestinationWatch: a report of a target sent is the service's (the older
+  forgotten), one within the slack of degE7 too, another is a takeover; the report gate holds
+  targets back until an input that arrived after it, a vehicle that reported before and
+  reports nothing since is its operator's.
+- OriginWatch: asked ``command_retry`` s after its first heartbeat, ORIGIN_REQUESTS times;
+  its ack is told from a station's; the first origin is the world frame's, journaled before
+  it is taken, a far one is counted and the frame kept.
 """
 
 from __future__ import annotations
@@ -16,7 +27,13 @@ from types import SimpleNamespace
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from robustloc.bridges.autopilot import CommandAck, DataStream, MessageInterval
+from robustloc.bridges.autopilot import (
+    GUIDED, HOLD, CommandAck, DataStream, GlobalOrigin, MessageInterval, ParamRead, ParamValue, ReportedTarget,
+    RequestMessage)
+from robustloc.service.failsafe_watch import (
+    NO_FAILSAFE_WORDS, NOT_RESUMED, PARAM_READS, FailsafeWatch)
+from robustloc.service.origins import ORIGIN_REQUESTS, ORIGINS_AGREE_M, OriginWatch
+from robustloc.service.target_reports import TARGET_REPORT_M, DestinationWatch, TargetReports
 from robustloc.service.telemetry_rates import (
     RATE_REQUESTS, RATE_SAMPLES, TelemetryRates, median_gap, newest_of, rates_afresh, sent_every)
 from robustloc.service.vehicles import VehicleState
@@ -28,10 +45,37 @@ class Owner:
     """What a part uses of its VehicleControl: config, counters, reject, _send_command."""
 
     def __init__(self, **config) -> None:
-        self.config = SimpleNamespace(**{"telemetry_rate_hz": 4.0, "command_retry": 1.0, **config})
+        self.config = SimpleNamespace(**{"telemetry_rate_hz": 4.0, "command_retry": 1.0, "heartbeat_timeout": 3.0,
+                                         "system_id": 245, "auto_resume_after_own_failsafe": True,
+                                         "target_reports": True, **config})
         self.counters: Counter = Counter()
         self.refused: list[tuple[str, str]] = []
         self.sent: list = []
+        self.takeovers: list[tuple[int, str]] = []   # _operator_takeover and _taken_by_station alike
+        self.journaled: list = []
+        self.journal = SimpleNamespace(append=lambda kind, ev, vehicle=None: self.journaled.append((kind, ev)))
+        self.world_frame_origin, self.world_origin_from, self.world_origin_restored = None, None, False
+        self.estimates = 0
+        self.retried: list[int] = []
+        self.watching = True
+
+    def _operator_takeover(self, vs: VehicleState, reason: str) -> None:
+        self.takeovers.append((vs.vehicle, reason))
+
+    def _taken_by_station(self, vs: VehicleState, reason: str) -> None:
+        self.takeovers.append((vs.vehicle, reason))
+
+    def _watching(self, vs: VehicleState) -> bool:
+        return self.watching
+
+    def _waited(self, since: float, now: float) -> float:
+        return now - since
+
+    def _retry_withheld(self, vs: VehicleState, now: float) -> None:
+        self.retried.append(vs.vehicle)
+
+    def publish_estimate(self) -> None:
+        self.estimates += 1
 
     def reject(self, key: str, reason: str, publish: bool = True) -> None:
         self.counters[f"rejected.{key}"] += 1
@@ -125,3 +169,140 @@ def test_zero_rate_asks_nothing():
     owner, vs = Owner(telemetry_rate_hz=0.0), _vehicle(1.0)
     TelemetryRates(owner).ask(vs, 10.0)
     assert owner.sent == [] and sent_every(vs, POS) == pytest.approx(1.0)
+
+
+def _back(mode=HOLD, armed=True) -> VehicleState:
+    """A vehicle whose link came back at 100 s (lost at 95 s), found in ``mode``."""
+    vs = VehicleState(1, mode=mode, armed=armed, lost_heard=95.0, back_wall=100.0, arrived_last=100.0)
+    vs.failsafe.station, vs.failsafe.action = 245, 2   # its GCS failsafe watches the service, HOLD
+    return vs
+
+
+def test_its_gcs_failsafe_said_in_time_takes_it_back_and_spends_the_window():
+    owner, vs = Owner(), _back()
+    watch = FailsafeWatch(owner)
+    assert watch.window_open(vs, 101.0) and not watch.window_open(vs, 107.0)   # 2 heartbeat_timeout
+    auto, said, why = watch.judge_return(vs, back=True)
+    assert (auto, said, why) == (True, None, "")
+    watch.await_words(vs, "left GUIDED/armed", 101.0)
+    assert vs.failsafe.wait == ("left GUIDED/armed" + NOT_RESUMED, 104.0)
+    assert owner.counters["vehicle.failsafe_words_awaited"] == 1
+    assert not watch.judge_wait(vs)   # nothing heard yet, the wait not over
+    assert watch.on_status_text(vs, "GCS Failsafe Cleared ", 102.0)   # its words, spaces aside
+    assert watch.judge_wait(vs) and vs.failsafe.wait is None and vs.failsafe.taken == 100.0
+    assert owner.counters["vehicle.own_failsafe_said"] == 1 and owner.takeovers == []
+    assert not watch.window_open(vs, 101.0)   # taken once: a failsafe's mode next is a new change
+
+
+def test_no_word_by_the_end_of_the_wait_is_its_operators():
+    owner, vs = Owner(), _back()
+    watch = FailsafeWatch(owner)
+    watch.await_words(vs, "left", 101.0)
+    assert not watch.on_status_text(vs, "PreArm: Throttle below failsafe", 103.0)
+    vs.arrived_last = 104.5   # an input that arrived after the wait's end
+    assert watch.judge_wait(vs) and vs.failsafe.wait is None
+    assert owner.takeovers == [(1, "left" + NOT_RESUMED + NO_FAILSAFE_WORDS)]
+    assert owner.counters["vehicle.failsafe_unsaid"] == 1
+
+
+def test_a_station_heard_makes_its_words_no_evidence():
+    owner, vs = Owner(), _back()
+    vs.station_heard = (255, 97.0)
+    watch = FailsafeWatch(owner)
+    watch.on_status_text(vs, "GCS Failsafe", 99.0)
+    auto, said, why = watch.judge_return(vs, back=True)
+    assert auto and said is False and "system 255" in why and vs.failsafe.taken is None
+    assert watch.judge_return(vs, back=False)[0] is False
+    owner.config.auto_resume_after_own_failsafe = False
+    assert watch.judge_return(_back(), back=True) == (False, None, "")
+
+
+def test_failsafe_parameters_are_read_apart_and_checked():
+    owner, vs = Owner(), VehicleState(1)
+    watch = FailsafeWatch(owner)
+    for t in (0.0, 0.5, 1.0, 2.0, 3.0, 4.0, 5.0):
+        watch.ask_params(vs, t)
+    names = [c.name for c in owner.sent if isinstance(c, ParamRead)]
+    assert names == ["SYSID_MYGCS", "FS_ACTION"] + ["SYSID_MYGCS", "MAV_GCS_SYSID", "FS_ACTION"] * (PARAM_READS - 1)
+    assert owner.counters["vehicle.param_reads_exhausted"] == 1
+    watch.on_param_value(vs, ParamValue("FS_ACTION", 2.5))
+    watch.on_param_value(vs, ParamValue("SYSID_MYGCS", 0.0))
+    assert (vs.failsafe.station, vs.failsafe.action) == (None, None) and len(owner.refused) == 2
+    watch.on_param_value(vs, ParamValue("MAV_GCS_SYSID", 245.0))
+    watch.on_param_value(vs, ParamValue("CRUISE_SPEED", 2.0))
+    assert vs.failsafe.station == 245 and owner.counters["vehicle.failsafe_param"] == 1
+
+
+def test_a_report_of_a_target_sent_is_the_services_and_forgets_the_older():
+    r = TargetReports()
+    r.expect(1.0, 2.0, 10.0)
+    r.expect(1.0, 2.0, 11.0)   # a re-send: one entry
+    r.expect(3.0, 4.0, 12.0)
+    assert list(r.own) == [(1.0, 2.0), (3.0, 4.0)] and r.own_wall == 10.0 and not r.shown
+    assert r.reports_own(3.0 + 0.9 * TARGET_REPORT_M, 4.0) and list(r.own) == [(3.0, 4.0)] and r.shown
+    assert not r.reports_own(1.0, 2.0)   # gone past it
+    r.forget()
+    assert not r.own and r.own_wall is None and not r.shown
+
+
+def test_a_destination_the_service_did_not_send_is_a_takeover():
+    owner, vs = Owner(), VehicleState(1, mode=GUIDED, armed=True)
+    watch = DestinationWatch(owner)
+    vs.reports.expect(1.0, 2.0, 0.0)
+    watch.on_reported_target(vs, ReportedTarget(1.0, 2.0, geodetic=False), 1.0, 1.0)
+    assert owner.takeovers == [] and vs.reports.last == 1.0
+    watch.on_reported_target(vs, ReportedTarget(9.0, 9.0, geodetic=False), 2.0, 2.0)
+    assert owner.takeovers and "(9.00, 9.00) m the service did not send" in owner.takeovers[0][1]
+    vs2 = VehicleState(2, mode=GUIDED)
+    vs2.reports.expect(1.0, 2.0, 0.0)
+    watch.on_reported_target(vs2, ReportedTarget(47.0, 8.0, geodetic=True), 1.0, 1.0)
+    assert owner.counters["vehicle.target_report_unplaced"] == 1   # no EKF origin to place it
+
+
+def test_the_report_gate_holds_targets_until_an_input_after_it():
+    owner, vs = Owner(), VehicleState(1, mode=GUIDED, armed=True, back_wall=100.0)
+    watch = DestinationWatch(owner)
+    vs.reports.expect(1.0, 2.0, 0.0)
+    vs.reports.last = 90.0   # it reported its destination before the outage
+    vs.origin = (47.0, 8.0, 500.0)
+    watch.await_report(vs, 100.0, 100.0)
+    assert vs.reports.gate == 103.0 and vs.reports.gate_expects
+    vs.arrived_last = 102.0
+    assert not watch.gate_open(vs, 102.0)
+    watch.on_reported_target(vs, ReportedTarget(1.0, 2.0, geodetic=False), 102.5, 102.5)
+    assert vs.reports.gate is None and owner.retried == [1] and watch.gate_open(vs, 102.6)
+    watch.await_report(vs, 110.0, 110.0)   # a second outage: nothing reported since
+    vs.back_wall, vs.arrived_last = 110.0, 113.5
+    assert not watch.gate_open(vs, 113.5) and owner.counters["vehicle.destination_cleared"] == 1
+    assert "reports no destination since its link came back" in owner.takeovers[-1][1]
+
+
+def test_the_origin_is_asked_after_a_retry_and_its_ack_told_from_a_stations():
+    owner, vs = Owner(), VehicleState(1)
+    watch = OriginWatch(owner)
+    watch.ask(vs, 0.0)
+    assert owner.sent == []   # no heartbeat yet
+    watch.heard(vs, 0.0)
+    for t in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0):
+        watch.ask(vs, t)
+    assert owner.sent == [RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)] * ORIGIN_REQUESTS
+    ack = CommandAck(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_DENIED)
+    assert watch.on_request_ack(vs, ack) and owner.counters["vehicle.request_message_refused"] == 1
+    assert not watch.on_request_ack(vs, ack)   # none awaited: a ground station's
+    assert not watch.on_request_ack(vs, CommandAck(M.MAV_CMD_DO_SET_MODE, M.MAV_RESULT_DENIED))
+
+
+def test_the_first_origin_is_the_world_frames_and_a_far_one_is_counted():
+    owner, one, two = Owner(), VehicleState(1), VehicleState(2)
+    watch = OriginWatch(owner)
+    watch.on_origin(one, GlobalOrigin(0.0, 0.0, 0.0), rebooted=False)
+    assert owner.counters["vehicle.origin_zero"] == 1 and owner.world_frame_origin is None
+    watch.on_origin(one, GlobalOrigin(47.0, 8.0, 500.0), rebooted=True)
+    assert owner.counters["vehicle.origin_after_reboot"] == 1 and one.origin is None
+    watch.on_origin(one, GlobalOrigin(47.0, 8.0, 500.0), rebooted=False)
+    assert owner.journaled == [("origin", {"origin": [47.0, 8.0, 500.0], "vehicle": 1})]
+    assert owner.world_frame_origin == (47.0, 8.0, 500.0) and owner.estimates == 1
+    watch.on_origin(two, GlobalOrigin(47.0 + 10 * ORIGINS_AGREE_M / 111e3, 8.0, 500.0), rebooted=False)
+    assert owner.counters["vehicle.origin_mismatch"] == 1 and owner.world_frame_origin == (47.0, 8.0, 500.0)
+    watch.on_origin(two, GlobalOrigin(91.0, 8.0, 500.0), rebooted=False)
+    assert owner.counters["rejected.mavlink"] == 1
