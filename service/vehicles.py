@@ -95,6 +95,7 @@ from robustloc.scenario_files import float32_problem
 from robustloc.service.failsafe_watch import (
     CHANGED_BEFORE_WORDS, NOT_RESUMED, FailsafeFacts, FailsafeWatch)
 from robustloc.service.origins import OriginRequests, OriginWatch
+from robustloc.service.sources import MAX_OTHER_SYSTEMS, SourceFilter
 from robustloc.service.target_reports import DestinationWatch, TargetReports
 from robustloc.service.telemetry_rates import RateRequests, TelemetryRates, median_gap
 
@@ -127,8 +128,6 @@ MISSED_WINDOW = 60.0
 #: ready before health says so (``vehicles_not_ready``): its pre-arm checks fail, or it
 #: ignores the commands
 NOT_READY_COMMANDS = 5
-#: other system ids remembered per vehicle key (a vehicle with another SYSID_THISMAV, a bridge's mix-up)
-MAX_OTHER_SYSTEMS = 8
 #: s of the vehicle's clock a first position waits for an ATTITUDE (the start pose's heading)
 #: before the vehicle is registered at heading 0 (counted: ``vehicle.no_attitude``)
 ATTITUDE_GRACE = 2.0
@@ -316,7 +315,7 @@ class VehicleState:
     suspect: list = field(default_factory=list)   # (Bearing, Unix stamp) that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
-    #: components on its system id that are not its autopilot (VehicleControl._other_component)
+    #: components on its system id that are not its autopilot (SourceFilter._other_component)
     other_components: set = field(default_factory=set)
     #: of those, the components whose heartbeat says it is an autopilot's (not the configured
     #: ``autopilot_component``: a PX4 with another MAV_COMP_ID, a second autopilot, a spoof)
@@ -551,7 +550,8 @@ class VehicleControl:
     :attr:`telemetry_rates` (:class:`~robustloc.service.telemetry_rates.TelemetryRates`),
     :attr:`failsafe_watch` (:class:`~robustloc.service.failsafe_watch.FailsafeWatch`),
     :attr:`destination_watch` (:class:`~robustloc.service.target_reports.DestinationWatch`),
-    :attr:`origin_watch` (:class:`~robustloc.service.origins.OriginWatch`)."""
+    :attr:`origin_watch` (:class:`~robustloc.service.origins.OriginWatch`),
+    :attr:`source_filter` (:class:`~robustloc.service.sources.SourceFilter`)."""
 
     def _start_vehicle_control(self) -> None:
         """Make the parts (before anything is restored or handled)."""
@@ -559,6 +559,7 @@ class VehicleControl:
         self.failsafe_watch = FailsafeWatch(self)
         self.destination_watch = DestinationWatch(self)
         self.origin_watch = OriginWatch(self)
+        self.source_filter = SourceFilter(self)
 
     def heard_at(self, vs: VehicleState) -> float | None:
         """Clock s the vehicle's autopilot's heartbeat last arrived: the transport's stamp
@@ -617,20 +618,8 @@ class VehicleControl:
         if vs is None:
             self.counters["mavlink.unknown_vehicle"] += 1
             return
-        if msg.get_srcSystem() != vehicle:
-            self.counters["mavlink.wrong_system"] += 1
-            if len(vs.other_systems) < MAX_OTHER_SYSTEMS:   # shown while the service waits for it
-                vs.other_systems.add(msg.get_srcSystem())
+        if not self.source_filter.takes(vs, msg):
             return
-        if not autopilot.from_autopilot(msg, vehicle, self.config.autopilot_component):
-            self._other_component(vs, msg)
-            return
-        if msg.get_type() == "HEARTBEAT":
-            why = autopilot.not_rover(msg)
-            if why is not None:
-                self._not_rover(vs, why)
-                return
-            vs.not_rover = None
         vs.catching_up = late
         vs.quiet_longest = max(vs.quiet_longest, arrived - vs.arrived_last)
         vs.arrived_last = max(vs.arrived_last, arrived)
@@ -695,56 +684,6 @@ class VehicleControl:
         judged on it (:meth:`FailsafeWatch.judge_wait`), and a vehicle judged configured."""
         if vs.failsafe.wait is not None and self.failsafe_watch.judge_wait(vs) and vs.link == Link.CONFIGURING:
             self._configure(vs, now)
-
-    def _not_rover(self, vs: VehicleState, why: str) -> None:
-        """Its autopilot's heartbeat is none of an ArduPilot Rover's (:func:`autopilot.not_rover`:
-        PX4, a Copter or a Plane): the service would read its mode wrong and
-        command another mode than it means (its GUIDED, 15, is a Copter's AUTOTUNE), so the
-        heartbeat is not taken (nor counted as heard: a vehicle that sends only such is never
-        commanded, and one that was is lost). Counted (``mavlink.not_rover``), refused on
-        diagnostics once a reason, named by health (:attr:`VehicleState.not_rover`)."""
-        self.counters["mavlink.not_rover"] += 1
-        if vs.not_rover != why:
-            vs.not_rover = why
-            self.reject("mavlink", f"vehicle {vs.vehicle}: its autopilot's HEARTBEAT says {why}: the service reads "
-                                   "and commands ArduPilot Rover's modes (GUIDED = 15), so it is not taken and "
-                                   "nothing is sent to it")
-
-    def _other_component(self, vs: VehicleState, msg: Any) -> None:
-        """A message on the vehicle's system id that is not its autopilot's
-        (:func:`autopilot.from_autopilot`: a companion computer, a gimbal, a camera, a ground
-        station or a second autopilot on another component, each with a clock, a position
-        and a mode of its own; or a heartbeat of the autopilot's component that says it is no
-        autopilot): nothing of the vehicle's state is taken from it. Counted
-        (``mavlink.other_component``); the first of each component is refused with its
-        reason on diagnostics, and the component shown in ``service/state``
-        (``other_components``); a component whose heartbeat says it is an autopilot's, once
-        more, with the ``autopilot_component`` that would make it the vehicle's
-        (``other_autopilots``)."""
-        self.counters["mavlink.other_component"] += 1
-        comp, ours = msg.get_srcComponent(), self.config.autopilot_component
-        if comp != ours and msg.get_type() == "HEARTBEAT" and autopilot.says_autopilot(msg) \
-                and comp not in vs.other_autopilots and len(vs.other_autopilots) < MAX_OTHER_SYSTEMS:
-            # an autopilot on another component: a PX4 whose MAV_COMP_ID is not the configured
-            # one, or a second autopilot, or a companion that claims to be one: said once, with
-            # the setting that makes it the vehicle's if it is (never taken on its word)
-            vs.other_autopilots.add(comp)
-            if len(vs.other_components) < MAX_OTHER_SYSTEMS:
-                vs.other_components.add(comp)
-            self.reject("mavlink", f"vehicle {vs.vehicle}: a HEARTBEAT of an autopilot (type {msg.type}, autopilot "
-                                   f"{msg.autopilot}) on component {comp}, not autopilot_component {ours}: not taken "
-                                   f"as the vehicle's; if it is its autopilot, set autopilot_component = {comp}")
-            return
-        if comp in vs.other_components or len(vs.other_components) >= MAX_OTHER_SYSTEMS:
-            return
-        vs.other_components.add(comp)
-        if comp == ours:
-            why = (f"a HEARTBEAT of component {comp} that is no autopilot's (type {msg.type}, autopilot "
-                   f"{msg.autopilot}): not taken as the vehicle's")
-        else:
-            why = (f"{msg.get_type()} of component {comp}, not its autopilot's ({ours}): "
-                   "that component's messages are not taken as the vehicle's state")
-        self.reject("mavlink", f"vehicle {vs.vehicle}: {why}")
 
     def handle_other_station(self, vehicle: int, msg: Any) -> None:
         """A message another node (not the service) sent to ``vehicle`` on its command key:

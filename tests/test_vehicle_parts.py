@@ -14,6 +14,9 @@ test_failsafe_station.py drive the same parts through a real core and the SITL.
   forgotten), one within the slack of degE7 too, another is a takeover; the report gate holds
   targets back until an input that arrived after it, a vehicle that reported before and
   reports nothing since is its operator's.
+- SourceFilter: on a vehicle's key only its autopilot's messages are taken: another system,
+  another component (an autopilot's heartbeat on one named with the setting), a heartbeat that
+  is no Rover's are counted, each named once.
 - OriginWatch: asked ``command_retry`` s after its first heartbeat, ORIGIN_REQUESTS times;
   its ack is told from a station's; the first origin is the world frame's, journaled before
   it is taken, a far one is counted and the frame kept.
@@ -33,6 +36,7 @@ from robustloc.bridges.autopilot import (
 from robustloc.service.failsafe_watch import (
     NO_FAILSAFE_WORDS, NOT_RESUMED, PARAM_READS, FailsafeWatch)
 from robustloc.service.origins import ORIGIN_REQUESTS, ORIGINS_AGREE_M, OriginWatch
+from robustloc.service.sources import SourceFilter
 from robustloc.service.target_reports import TARGET_REPORT_M, DestinationWatch, TargetReports
 from robustloc.service.telemetry_rates import (
     RATE_REQUESTS, RATE_SAMPLES, TelemetryRates, median_gap, newest_of, rates_afresh, sent_every)
@@ -45,7 +49,7 @@ class Owner:
     """What a part uses of its VehicleControl: config, counters, reject, _send_command."""
 
     def __init__(self, **config) -> None:
-        self.config = SimpleNamespace(**{"telemetry_rate_hz": 4.0, "command_retry": 1.0, "heartbeat_timeout": 3.0,
+        self.config = SimpleNamespace(**{"autopilot_component": 1, "telemetry_rate_hz": 4.0, "command_retry": 1.0, "heartbeat_timeout": 3.0,
                                          "system_id": 245, "auto_resume_after_own_failsafe": True,
                                          "target_reports": True, **config})
         self.counters: Counter = Counter()
@@ -306,3 +310,33 @@ def test_the_first_origin_is_the_world_frames_and_a_far_one_is_counted():
     assert owner.counters["vehicle.origin_mismatch"] == 1 and owner.world_frame_origin == (47.0, 8.0, 500.0)
     watch.on_origin(two, GlobalOrigin(91.0, 8.0, 500.0), rebooted=False)
     assert owner.counters["rejected.mavlink"] == 1
+
+
+def _frame(msg, system: int, component: int):
+    """``msg`` as the service gets it: encoded by a node (system, component), parsed back."""
+    sender = M.MAVLink(None, srcSystem=system, srcComponent=component)
+    return M.MAVLink(None).parse_char(msg.pack(sender))
+
+
+def _heartbeat(system: int = 1, component: int = 1, autopilot: int = M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+               kind: int = M.MAV_TYPE_GROUND_ROVER):
+    return _frame(M.MAVLink_heartbeat_message(kind, autopilot, 0, 15, 0, 3), system, component)
+
+
+def test_only_its_autopilots_messages_are_taken():
+    owner, vs = Owner(), VehicleState(1)
+    source = SourceFilter(owner)
+    assert source.takes(vs, _heartbeat())
+    assert not source.takes(vs, _heartbeat(system=7)) and vs.other_systems == {7}
+    assert owner.counters["mavlink.wrong_system"] == 1
+    assert not source.takes(vs, _heartbeat(component=191))   # an autopilot's heartbeat on another component
+    assert vs.other_autopilots == {191} and "set autopilot_component = 191" in owner.refused[-1][1]
+    camera = _heartbeat(component=100, autopilot=M.MAV_AUTOPILOT_INVALID, kind=M.MAV_TYPE_CAMERA)
+    assert not source.takes(vs, camera) and not source.takes(vs, camera)
+    assert vs.other_components == {191, 100} and owner.counters["mavlink.other_component"] == 3
+    assert len(owner.refused) == 2   # each component named once
+    px4 = _heartbeat(autopilot=M.MAV_AUTOPILOT_PX4)
+    assert not source.takes(vs, px4) and not source.takes(vs, px4)
+    assert vs.not_rover.startswith("autopilot 12") and owner.counters["mavlink.not_rover"] == 2
+    assert len(owner.refused) == 3   # its reason named once
+    assert source.takes(vs, _heartbeat()) and vs.not_rover is None
