@@ -22,8 +22,9 @@ from typing import TYPE_CHECKING, Any
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from robustloc.bridges.autopilot import GUIDED, MissionAck, ReportedTarget
+from robustloc.bridges.autopilot import GUIDED, MissionAck, MissionRequest, ReportedTarget
 from robustloc.bridges.geodesy import geodetic_to_local
+from robustloc.service.sources import MAX_OTHER_SYSTEMS
 
 if TYPE_CHECKING:
     from robustloc.service.vehicles import VehicleState
@@ -121,6 +122,14 @@ class DestinationWatch:
         core.counters["vehicle.target_report_awaited"] += 1
         if vs.origin is None:   # a geodetic report is placed through its EKF origin: ask now
             core.origin_watch.ask_soon(vs, now)
+
+    @staticmethod
+    def on_mission_request(vs: VehicleState, req: MissionRequest, arrived: float) -> None:
+        """A MISSION_REQUEST the vehicle sent another system (a mission upload), arrived at
+        ``arrived`` (clock s): the MISSION_ACK that ends it is no takeover (:meth:`on_mission_ack`)."""
+        requests = vs.reports.mission_requests
+        if req.target_system in requests or len(requests) < MAX_OTHER_SYSTEMS:
+            requests[req.target_system] = arrived
 
     def on_mission_ack(self, vs: VehicleState, ack: MissionAck, now: float) -> None:
         """A MISSION_ACK the vehicle sent another system, arrived at ``now`` (clock s; its

@@ -95,7 +95,7 @@ from robustloc.scenario_files import float32_problem
 from robustloc.service.failsafe_watch import (
     CHANGED_BEFORE_WORDS, NOT_RESUMED, FailsafeFacts, FailsafeWatch)
 from robustloc.service.origins import OriginRequests, OriginWatch
-from robustloc.service.sources import MAX_OTHER_SYSTEMS, SourceFilter
+from robustloc.service.sources import SourceFilter
 from robustloc.service.target_reports import DestinationWatch, TargetReports
 from robustloc.service.telemetry_rates import RateRequests, TelemetryRates, median_gap
 
@@ -590,11 +590,9 @@ class VehicleControl:
                                            f"({autopilot.command_name(ack.command)}, accepted)")
             return
         vs.commands_unanswered = 0   # it answers the service's commands (whatever it answered)
-        if self.origin_watch.on_request_ack(vs, ack):
-            pass   # the answer to the service's own request for the origin (:meth:`ask_origins`)
-        elif ack.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+        if ack.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             self.telemetry_rates.on_ack(vs, ack, now)
-        elif not ack.accepted:
+        elif not self.origin_watch.on_request_ack(vs, ack) and not ack.accepted:   # not the origin's answer
             if vs.own_change is not None and ack.command in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM):
                 vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
             self.reject("mavlink", f"vehicle {vs.vehicle} refused command {ack.command}: result {ack.result}")
@@ -653,10 +651,7 @@ class VehicleControl:
         elif isinstance(tm, ReportedTarget):
             self.destination_watch.on_reported_target(vs, tm, now, arrived)
         elif isinstance(tm, MissionRequest):
-            # a mission upload to another system: the MISSION_ACK that ends it is no takeover
-            requests = vs.reports.mission_requests
-            if tm.target_system in requests or len(requests) < MAX_OTHER_SYSTEMS:
-                requests[tm.target_system] = arrived
+            self.destination_watch.on_mission_request(vs, tm, arrived)
         elif isinstance(tm, MissionAck):
             self.destination_watch.on_mission_ack(vs, tm, arrived)
         elif isinstance(tm, SystemTime):

@@ -31,8 +31,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from robustloc.bridges.autopilot import (
-    GUIDED, HOLD, CommandAck, DataStream, GlobalOrigin, MessageInterval, ParamRead, ParamValue, ReportedTarget,
-    RequestMessage)
+    GUIDED, HOLD, CommandAck, DataStream, GlobalOrigin, MessageInterval, MissionAck, MissionRequest, ParamRead,
+    ParamValue, ReportedTarget, RequestMessage)
 from robustloc.service.failsafe_watch import (
     NO_FAILSAFE_WORDS, NOT_RESUMED, PARAM_READS, FailsafeWatch)
 from robustloc.service.origins import ORIGIN_REQUESTS, ORIGINS_AGREE_M, OriginWatch
@@ -261,6 +261,18 @@ def test_a_destination_the_service_did_not_send_is_a_takeover():
     vs2.reports.expect(1.0, 2.0, 0.0)
     watch.on_reported_target(vs2, ReportedTarget(47.0, 8.0, geodetic=True), 1.0, 1.0)
     assert owner.counters["vehicle.target_report_unplaced"] == 1   # no EKF origin to place it
+
+
+def test_a_mission_ack_after_its_requests_is_an_upload_and_one_without_a_guided_waypoint():
+    owner, vs = Owner(), VehicleState(1, mode=GUIDED, armed=True)
+    watch = DestinationWatch(owner)
+    watch.on_mission_request(vs, MissionRequest(255), 10.0)
+    watch.on_mission_ack(vs, MissionAck(M.MAV_MISSION_ACCEPTED, 255), 11.0)
+    assert owner.takeovers == [] and vs.station_heard is None   # the end of an upload
+    watch.on_mission_ack(vs, MissionAck(M.MAV_MISSION_ACCEPTED, 245), 12.0)   # the service's own: not another's
+    watch.on_mission_ack(vs, MissionAck(M.MAV_MISSION_ACCEPTED, 255), 12.0)   # no request before it
+    assert owner.takeovers == [(1, "system 255 gave it a guided waypoint (MISSION_ACK accepted)")]
+    assert vs.station_heard == (255, 12.0) and owner.counters["mavlink.mission_ack_for_other"] == 2
 
 
 def test_the_report_gate_holds_targets_until_an_input_after_it():
