@@ -119,6 +119,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.world_origin_restored = False
         self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
         self.counters: Counter = Counter()
+        self._start_vehicle_control()   # its parts (VehicleControl), before the restore below
         #: the newest refusals, each checked once when made: diagnostics carries them as they are
         self.rejections: deque[Rejection] = deque(maxlen=MAX_REJECTIONS)
         #: see DIAGNOSTICS_INTERVAL (0: a message for every refusal)
@@ -576,7 +577,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         """The geodetic point (lat deg, lon deg, alt m) of the world frame's (0, 0): the
         first EKF origin a vehicle sent, kept (the vehicles share one local frame, and it
         does not move) and journaled (a restart restores it), None before any has
-        (:meth:`_on_origin`)."""
+        (:meth:`OriginWatch.on_origin`)."""
         return self.world_frame_origin
 
     def tick(self, now: float) -> None:
@@ -618,10 +619,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             self._release_held(vs, now)
             if vs.link != Link.READY or self.mission != Mission.RUNNING or self.input_behind:
                 continue
-            if vs.report_gate is not None:
+            if vs.reports.gate is not None:
                 # after an outage, its reported destination before any target (_send_target): no
-                # arrival or bearing timeout meanwhile; when the wait ends without a report, _report_gate_open decides
-                if not self._report_gate_open(vs, now):
+                # arrival or bearing timeout meanwhile; when the wait ends without a report, DestinationWatch.gate_open decides
+                if not self.destination_watch.gate_open(vs, now):
                     continue
                 if vs.resume_pending:
                     self._retry_withheld(vs, now)
