@@ -20,7 +20,13 @@ from robustloc.errors import ConfigError
 from robustloc.graphs.mission import MAX_BEARING_BOUND_DEG, MAX_HEADING_BOUND_DEG, MISSIONS, MissionModel
 
 #: a scenario file's keys that describe the truth (and the run length): never the service's
-TRUTH_KEYS = ("source", "start", "start_heading_deg", "compass_bias_deg", "steps", "vehicles")
+TRUTH_KEYS = ("source", "start", "start_heading_deg", "compass_bias_deg", "steps", "vehicles",
+              *("bearing_noise_scale", "bearing_bias_deg", "outlier_burst", "step_scale_error", "heading_drift_deg",
+                "bearing_lag_steps"))
+#: the truth keys of an unmodelled error of every vehicle's sensors or odometry, with the value
+#: that means none (sim.scenarios.Scenario: the world is not the mission model)
+MODEL_ERROR_KEYS: dict[str, float] = {"bearing_noise_scale": 1.0, "bearing_bias_deg": 0.0, "outlier_burst": 1,
+                                      "step_scale_error": 0.0, "heading_drift_deg": 0.0, "bearing_lag_steps": 0.0}
 
 
 #: m: a step, the scenario's and the service's ``step`` setting (1 mm .. 10 km; below 1 mm no
@@ -54,6 +60,16 @@ NUMERIC_KEYS: dict[str, tuple[float, bool, float, bool, str]] = {
     "model_sigma": (0.0, True, MAX_COORDINATE_M, True, "m"),
     "start_heading_deg": (-360.0, True, 360.0, True, "deg"),
     "compass_bias_deg": (-180.0, True, 180.0, True, "deg"),     # truth: the estimator never knows it
+    # truth, unmodelled (MODEL_ERROR_KEYS): the bearing error's std over the model's, a fixed
+    # bearing offset, outliers in bursts of this many bearings, the true step's relative length
+    # over the commanded's minus 1, the compass bias's growth per step, bearings taken this many
+    # steps of travel before the pose they are stamped with
+    "bearing_noise_scale": (0.0, False, 4.0, True, ""),
+    "bearing_bias_deg": (-180.0, True, 180.0, True, "deg"),
+    "outlier_burst": (1.0, True, 1000.0, True, "bearings"),
+    "step_scale_error": (-0.5, True, 0.5, True, ""),
+    "heading_drift_deg": (-10.0, True, 10.0, True, "deg a step"),
+    "bearing_lag_steps": (0.0, True, 10.0, True, "steps"),
 }
 
 

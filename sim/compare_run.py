@@ -12,6 +12,13 @@ Simulated robot (paper §3.3, DESIGN §3):
 - a compass bias (the scenario's ``compass_bias_deg``, unmodelled: sim.sensors.Compass):
   the robot steers by its compass, so its true heading is ``a_true - b``, its start pose
   is given at the heading the compass reads, and a world-frame bearing is turned by it;
+- the scenario's unmodelled errors (``Scenario.model_errors``; none by default): the
+  goniometer's (sim.sensors.SensorErrors: a true std other than the model's, a bearing
+  offset, outliers in bursts), a true step ``1 + step_scale_error`` times the commanded one,
+  a compass bias growing by ``heading_drift_deg`` a step, and each bearing taken at the true
+  pose ``bearing_lag_steps`` steps of travel back along the path (at the start while the
+  path is shorter; the heading of the leg it is on), given to the estimator at the pose of
+  its step; the bounds (CRLB, info bound, graph at truth) stay those of the stamped poses;
 - headings: the service's decision rule, ``graphs.policy.next_heading``, on the knowledge
   ``graphs.policy.knowledge_from_estimator`` reads off the estimator; an oracle strategy
   (:mod:`robustloc.sim.oracle`) plans on the truth instead (the true source, the true
@@ -52,7 +59,7 @@ from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_hea
 from robustloc.graphs.records import model_floors
 from robustloc.sim.oracle import info_bound, information_det, is_oracle, oracle_heading, oracle_horizon
 from robustloc.sim.scenarios import Scenario
-from robustloc.sim.sensors import Compass, Goniometer, fleet_seed, noise_streams
+from robustloc.sim.sensors import Compass, Goniometer, SensorErrors, fleet_seed, noise_streams
 
 #: runs.csv columns, in order. Units: m, rad; ``crlb`` = sqrt(tr(J^-1)) m and ``info_bound`` =
 #: det(J)^(-1/4) m (sim.oracle.info_bound) of the known-position Fisher information J of the
@@ -176,6 +183,22 @@ def crlb_of_path(source, positions, bearing_std: float) -> float:
     return acc.sqrt_trace()
 
 
+def lagged_pose(path, lag: float) -> tuple[np.ndarray, float]:
+    """(position (2,) m, heading rad) ``lag`` steps of travel back from the last pose of
+    ``path`` (true (x, y, heading) after each step, the start first), linear along the leg it
+    falls on, with that leg's heading; the start pose when the path is shorter."""
+    j = len(path) - 1 - lag
+    if j <= 0:
+        return np.array(path[0][:2], dtype=float), float(path[0][2])
+    i = int(math.floor(j))
+    f = j - i
+    a = np.array(path[i][:2], dtype=float)
+    if f == 0.0:
+        return a, float(path[i][2])
+    b = np.array(path[i + 1][:2], dtype=float)
+    return a + f * (b - a), float(path[i + 1][2])
+
+
 def _nees(err: np.ndarray, cov) -> float:
     if cov is None:
         return math.nan
@@ -291,7 +314,9 @@ def _simulate_run(spec: RunSpec) -> RunResult:
     motion, step, noise = scn.motion_noise, scn.step, scn.bearing_noise_model
     frame = scn.sensor_frame
     compasses = [Compass(b) for b in scn.compass_biases]       # truth: the estimator never knows them
-    gonio = [Goniometer(src, frame, st[1], c) for st, c in zip(streams, compasses)]
+    drift, lag, stretch = math.radians(scn.heading_drift_deg), scn.bearing_lag_steps, 1.0 + scn.step_scale_error
+    errors = SensorErrors.of(scn)
+    gonio = [Goniometer(src, frame, st[1], c, errors) for st, c in zip(streams, compasses)]
     oracle = is_oracle(spec.strategy)
     rule = None if oracle else parse_rule(spec.strategy, guard=spec.guard, candidates=spec.candidates,
                                            horizon=spec.horizon)
@@ -303,7 +328,9 @@ def _simulate_run(spec: RunSpec) -> RunResult:
     true_poses = {v: [(*u_true[v - 1], th_true[v - 1])] for v in ids}     # for graph_bound at the end
 
     def bearing(i: int) -> float:
-        return gonio[i].measure(i + 1, 0.0, u_true[i], th_true[i], noise).azimuth
+        if not lag:
+            return gonio[i].measure(i + 1, 0.0, u_true[i], th_true[i], noise).azimuth
+        return gonio[i].measure(i + 1, 0.0, *lagged_pose(true_poses[i + 1], lag), noise).azimuth
 
     for i in range(n):
         est.add_bearing(i + 1, bearing(i), frame=frame)
@@ -335,15 +362,21 @@ def _simulate_run(spec: RunSpec) -> RunResult:
             # its target, as the service takes it: the believed (dead-reckoned) position plus the step
             pending.append(believed[i] + moves[i])
         measured = []
+        if drift:         # the compass bias of step k, by which each vehicle steers and reads
+            compasses = [Compass(b + k * drift) for b in scn.compass_biases]
+            for g, c in zip(gonio, compasses):
+                g.compass = c
         for i in range(n):        # every vehicle moves (its own motion draw), then takes its bearing
             r_true, a_true = motion.sample(streams[i][0], alpha[i], step)
             a_true = compasses[i].steers(a_true)      # it steers by its compass
+            if stretch != 1.0:
+                r_true *= stretch
             u_true[i] = u_true[i] + r_true * np.array([math.cos(a_true), math.sin(a_true)])
             th_true[i] = a_true
+            true_poses[i + 1].append((*u_true[i], th_true[i]))
             measured.append(bearing(i))
             believed[i] = pending[i]
             crlb.add(u_true[i])
-            true_poses[i + 1].append((*u_true[i], th_true[i]))
         if not crash:
             try:
                 for i in range(n):

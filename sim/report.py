@@ -263,6 +263,8 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     biases = [scn.compass_bias_deg] + [v.compass_bias_deg for v in scn.vehicles]
     if any(biases):          # the unmodelled truth the runs were driven with (deg, vehicle 1 first)
         summary["compass_bias_deg"] = biases
+    if scn.model_errors:     # the world's other unmodelled errors (scenario keys; sim.scenarios)
+        summary["model_errors"] = scn.model_errors
     if baseline != REFERENCE and REFERENCE in data:
         summary["paired_identification_d"] = paired_block(data, config.strategies, REFERENCE, cps[-1:], rng)
     others = [s for s in config.strategies if family(s) != "oracle"]
@@ -662,6 +664,15 @@ def _compass_text(biases) -> str:
             "(docs/science.md, an unmodelled compass bias). ")
 
 
+def _model_errors_text(errors) -> str:
+    """summary.md's words on the scenario's other unmodelled errors ("" without any)."""
+    if not errors:
+        return ""
+    each = ", ".join(f"{k} = {v:g}" for k, v in errors.items())
+    return (f"Unmodelled errors of the world: {each}, never told to the estimator (docs/science.md, when the "
+            "model is wrong); read NEES and its test as the check of the model. ")
+
+
 def _no_verdict_possible(runs: int, comparisons: int, alpha: float) -> list[str]:
     """summary.md's warning (lines) that no paired verdict can be significant with ``runs``
     runs and Holm over ``comparisons`` strategies; [] when one can."""
@@ -716,6 +727,7 @@ def markdown(summary: dict, command: str) -> str:
     lines = [f"# Criterion comparison — {summary['scenario']}, {summary['estimator']} estimator", "",
              f"Command: `{command}`", "",
              (f"{_fleet_text(summary.get('vehicles', 1))}{_compass_text(summary.get('compass_bias_deg'))}"
+              f"{_model_errors_text(summary.get('model_errors'))}"
               f"{runs_text(summary['runs'])} x {summary['steps']} steps per "
               f"strategy, seed {summary['seed']}, "
               f"trap guard {'on' if summary['guard'] else 'off'} for the uncertainty/posterior/lookahead families "

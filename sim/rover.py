@@ -15,7 +15,11 @@ go to the bearing, camera and truth sinks; the truth goes only to the truth sink
 The rover steers by its compass (:class:`~robustloc.sim.sensors.Compass`, the scenario's
 ``compass_bias_deg``): a leg commanded along alpha truly goes along ``alpha - b`` plus its
 noise, and the believed heading (what ATTITUDE reports) is what the compass reads, so with a
-bias the belief is the truth turned by ``b`` about the start.
+bias the belief is the truth turned by ``b`` about the start. The scenario's other unmodelled
+errors (``Scenario.model_errors``) but the bearing lag apply too: the goniometer's
+(:class:`~robustloc.sim.sensors.SensorErrors`), each leg's true length ``1 +
+step_scale_error`` times the commanded one, and a compass bias growing by
+``heading_drift_deg`` a leg (leg n's is ``compass_bias_deg + n heading_drift_deg``).
 
 No MAVLink here: :class:`robustloc.sim.protocol.Rover` adds ArduPilot's behaviour and
 decides when legs start and stop and when bearings are taken.
@@ -36,7 +40,8 @@ import numpy as np
 from robustloc.errors import InputError
 from robustloc.graphs.models import BearingNoise, MotionNoise, wrap_angle
 from robustloc.sim.scenarios import Scenario
-from robustloc.sim.sensors import BearingReading, CameraSensor, Compass, Goniometer, fleet_seed, noise_streams
+from robustloc.sim.sensors import (BearingReading, CameraSensor, Compass, Goniometer, SensorErrors, fleet_seed,
+                                  noise_streams)
 
 logger = logging.getLogger(__name__)
 
@@ -118,11 +123,12 @@ class RoverMotion:
         self._motion_rng, gonio_rng, camera_rng = noise_streams(self.seed_sequence)
         #: the heading reference it steers by and its goniometer turns world-frame readings by
         self.compass = Compass(scenario.compass_biases[0])
-        self.goniometer = Goniometer(scenario.source, scenario.sensor_frame, gonio_rng, self.compass)
+        errors = SensorErrors.of(scenario)     # unmodelled bearing errors (none by default)
+        self.goniometer = Goniometer(scenario.source, scenario.sensor_frame, gonio_rng, self.compass, errors)
         self.camera: CameraSensor | None = None
         if camera is not None:
             self.camera = CameraSensor(scenario.source, scenario.sensor_frame, camera_rng,
-                                       model=None if camera is True else camera, compass=self.compass)
+                                       model=None if camera is True else camera, compass=self.compass, errors=errors)
         self.bearing_sinks: list[Callable[[BearingReading], None]] = []
         self.camera_sinks: list[Callable[[BearingReading, bytes], None]] = []
         self.truth_sinks: list[Callable[[bytes], None]] = []
@@ -149,7 +155,11 @@ class RoverMotion:
         length = float(math.hypot(d[0], d[1]))
         heading = float(math.atan2(d[1], d[0])) if length > 0 else self.belief_heading
         true_len, true_heading = noise.sample(self._motion_rng, heading, length)  # always two draws
+        if self.scenario.heading_drift_deg:       # a drifting compass: its bias of this leg
+            self._set_compass(Compass(self.scenario.compass_biases[0]
+                                      + (self.legs_started + 1) * math.radians(self.scenario.heading_drift_deg)))
         true_heading = self.compass.steers(true_heading)      # it steers by its compass
+        true_len *= 1.0 + self.scenario.step_scale_error       # an unmodelled odometry scale error (0: none)
         true_end = self.true_pos + true_len * np.array([math.cos(true_heading), math.sin(true_heading)])
         duration_us = int(round(length / speed * 1e6)) if speed > 0 else 0
         self.legs_started += 1
@@ -164,6 +174,12 @@ class RoverMotion:
         logger.debug("leg %d: %s -> %s, %.4f m, %.3f s", self.legs_started, self.belief, target, length,
                      duration_us / 1e6)
         return self.leg
+
+    def _set_compass(self, compass: Compass) -> None:
+        """The heading reference from now on, the goniometer's and the camera's too."""
+        self.compass = self.goniometer.compass = compass
+        if self.camera is not None:
+            self.camera.goniometer.compass = compass
 
     def stop_leg(self) -> Leg | None:
         """Stop where we are: the current leg (returned; None if there was none) is cut at

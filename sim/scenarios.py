@@ -13,6 +13,12 @@ TOML keys (all optional, defaults = paper-2016)::
     start = [0.0, 0.0]           # m                                   -- truth
     start_heading_deg = 0.0      #                                     -- truth
     compass_bias_deg = 0.0       # fixed compass bias, unmodelled      -- truth
+    bearing_noise_scale = 1.0    # the true bearing error's std over the model's, unmodelled -- truth
+    bearing_bias_deg = 0.0       # fixed offset of every bearing, unmodelled                -- truth
+    outlier_burst = 1            # outliers come in bursts of this many bearings            -- truth
+    step_scale_error = 0.0       # true step length = (1 + this) x the commanded           -- truth
+    heading_drift_deg = 0.0      # the compass bias grows by this a step, deg              -- truth
+    bearing_lag_steps = 0.0      # bearings taken this many steps of travel early          -- truth
     steps = 120                  # run length
     step = 0.01                  # m per step                          -- mission model
     step_rel_bound = 0.01        # relative, bounded uniform
@@ -43,6 +49,20 @@ Vehicle 1 starts at ``start`` / ``start_heading_deg``; each entry of ``vehicles`
 next vehicle (2, 3, ...) with its own start (m, finite, off the source), heading and compass
 bias, so a file without ``vehicles`` is a one-robot scenario.
 
+The six keys after ``compass_bias_deg`` (:data:`robustloc.scenario_files.MODEL_ERROR_KEYS`) make
+the world differ from the mission model the estimator is told, one error each, alike for
+every vehicle, and never reach the service: the goniometer's error drawn with ``bearing_noise_scale``
+x the model's std (it still reports the model's sigma), every bearing offset by
+``bearing_bias_deg``, each outlier (``outlier_rate``, a rate of bearings) the start of a
+burst of ``outlier_burst`` consecutive outliers (bursts start at ``outlier_rate /
+outlier_burst`` a bearing), every true step ``1 + step_scale_error`` times the one the
+odometry reports, the compass bias ``compass_bias_deg + k heading_drift_deg`` at step k
+(the vehicle steers and a world-frame goniometer reads by it), each bearing taken
+``bearing_lag_steps`` steps of travel before the pose it is given to (at the start pose
+while the path is shorter). ``robustloc compare`` applies all six; ``robustloc sim``'s rover
+the first five (the service stamps and associates the bearings of a SITL rover itself).
+docs/science.md measures each against the decision rules.
+
 ``compass_bias_deg`` is vehicle 1's compass bias (each vehicle's entry has its own, default 0):
 a fixed angle, the same in every run, that the vehicle's heading reference reads above the
 true heading (deg, from +x toward +y). It is truth the estimator is never told (an
@@ -70,7 +90,10 @@ import numpy as np
 
 from robustloc.errors import ConfigError
 from robustloc.graphs.mission import MISSIONS, MissionModel
-from robustloc.scenario_files import (MAX_COORDINATE_M, MAX_STEPS, NUMERIC_KEYS, TRUTH_KEYS, arrival_tolerance,
+from robustloc.graphs.models import BearingNoise
+from robustloc.graphs.records import BEARING_STD_MAX
+from robustloc.scenario_files import (MAX_COORDINATE_M, MAX_STEPS, MODEL_ERROR_KEYS, NUMERIC_KEYS, TRUTH_KEYS,
+                                      arrival_tolerance,
                                       check_numeric_keys, float32_problem, number_text, read_scenario_file,
                                       scenario_path)
 
@@ -130,6 +153,13 @@ class Scenario(MissionModel):
     compass_bias_deg: float = 0.0
     steps: int = 120
     vehicles: tuple[VehicleStart, ...] = ()
+    # unmodelled errors of every vehicle (module docstring; MODEL_ERROR_KEYS has the values of none)
+    bearing_noise_scale: float = 1.0
+    bearing_bias_deg: float = 0.0
+    outlier_burst: int = 1
+    step_scale_error: float = 0.0
+    heading_drift_deg: float = 0.0
+    bearing_lag_steps: float = 0.0
 
     def __post_init__(self) -> None:
         check_numeric_keys({k: getattr(self, k) for k in NUMERIC_KEYS}, f"scenario {self.name!r}")
@@ -144,6 +174,13 @@ class Scenario(MissionModel):
         if not isinstance(self.steps, int) or isinstance(self.steps, bool) or not 1 <= self.steps <= MAX_STEPS:
             raise ConfigError(f"scenario {self.name!r}: steps must be an integer in 1..{MAX_STEPS}, got {self.steps!r}")
         _check_start_range(self.source, self.start, f"scenario {self.name!r}: start")
+        if not isinstance(self.outlier_burst, int) or isinstance(self.outlier_burst, bool):
+            raise ConfigError(f"scenario {self.name!r}: outlier_burst must be an integer in [1, 1000] bearings, "
+                              f"got {self.outlier_burst!r}")
+        if self.bearing_std * self.bearing_noise_scale > BEARING_STD_MAX:
+            raise ConfigError(f"scenario {self.name!r}: bearing_noise_scale {self.bearing_noise_scale:g} makes the true "
+                              f"bearing std {math.degrees(self.bearing_std * self.bearing_noise_scale):.3g} deg, "
+                              f"above {math.degrees(BEARING_STD_MAX):g} deg")
         object.__setattr__(self, "vehicles", self._checked_vehicles())
 
     def _checked_vehicles(self) -> tuple[VehicleStart, ...]:
@@ -172,6 +209,18 @@ class Scenario(MissionModel):
             _check_start_range(self.source, start, f"{where}: vehicle {n}: start")
             out.append(VehicleStart(start, float(v.start_heading_deg), float(v.compass_bias_deg)))
         return tuple(out)
+
+    @property
+    def model_errors(self) -> dict:
+        """The unmodelled errors of MODEL_ERROR_KEYS that are set (key -> value; {} when the
+        world is the mission model, a compass bias aside)."""
+        return {k: getattr(self, k) for k, none in MODEL_ERROR_KEYS.items() if getattr(self, k) != none}
+
+    @property
+    def true_bearing_noise(self) -> BearingNoise:
+        """The bearing error the world draws: the model's with ``bearing_noise_scale`` x its std."""
+        model = self.bearing_noise_model
+        return model if self.bearing_noise_scale == 1.0 else replace(model, std=model.std * self.bearing_noise_scale)
 
     @property
     def n_vehicles(self) -> int:
@@ -246,7 +295,8 @@ class Scenario(MissionModel):
         vehicle a table), the run length ``steps`` if given: what :func:`scenario_toml`
         writes and :func:`load_scenario` reads back into this scenario, so a comparison's
         summary.json records the problem it ran, not only the file's name. A compass bias
-        only where a compass has one (absent is none), so a problem without one never names it."""
+        only where a compass has one (absent is none), and an unmodelled error of
+        :attr:`model_errors` only where it is set, so a problem without one never names it."""
         def bias(b: float) -> dict:
             return {"compass_bias_deg": b} if b else {}
 
@@ -256,7 +306,7 @@ class Scenario(MissionModel):
         mission = {f.name: getattr(self, f.name) for f in fields(MissionModel) if f.name != "name"}
         vehicles = [{"start": list(v.start), "start_heading_deg": v.start_heading_deg, **bias(v.compass_bias_deg)}
                     for v in self.vehicles]
-        return truth | mission | ({"vehicles": vehicles} if vehicles else {})
+        return truth | self.model_errors | mission | ({"vehicles": vehicles} if vehicles else {})
 
     @property
     def source_array(self) -> np.ndarray:

@@ -18,6 +18,10 @@ dead-reckoned path is the true one turned by ``b`` about the start), and a world
 goniometer turns its body-frame reading by it (``m = atan2(s - u) + b + e``). A body-frame
 bearing is unbiased; it meets the bias through the heading the estimator gives its pose.
 
+:class:`SensorErrors` are a scenario's unmodelled bearing errors (truth: a true error std
+other than the model's, a fixed offset, outliers in bursts); the goniometer draws with them and
+reports the model's sigma, as a sensor whose data sheet is wrong would.
+
 Every draw comes from the generator handed in, one draw per reading, so a seeded run
 is reproducible whatever the wall-clock timing.
 """
@@ -26,7 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -59,6 +63,25 @@ class Compass:
         """The true heading (rad) at which the compass reads ``heading``: where a vehicle that
         steers by it to ``heading`` goes, ``wrap(heading - b)``."""
         return wrap_angle(heading - self.bias) if self.bias else heading
+
+
+@dataclass(frozen=True)
+class SensorErrors:
+    """A goniometer's errors the mission model does not have (truth, the estimator never knows):
+    its error drawn with ``noise_scale`` x the model's std, every reading offset by ``bias``
+    (rad, in the reading's frame), and each outlier of the model's ``outlier_rate`` the start of
+    ``burst`` consecutive outliers (bursts start at ``outlier_rate / burst`` a reading, none
+    while one lasts, so a little under ``outlier_rate`` of the readings are outliers). The
+    defaults are none: every reading as the model's, bit for bit."""
+
+    noise_scale: float = 1.0
+    bias: float = 0.0
+    burst: int = 1
+
+    @classmethod
+    def of(cls, scenario) -> "SensorErrors":
+        """A scenario's (``sim.scenarios.Scenario``: bearing_noise_scale, bearing_bias_deg, outlier_burst)."""
+        return cls(scenario.bearing_noise_scale, math.radians(scenario.bearing_bias_deg), scenario.outlier_burst)
 
 
 @dataclass(frozen=True)
@@ -106,17 +129,22 @@ class Goniometer:
     ``"body"`` (bearing relative to the robot's heading); ``rng``: the only source of
     randomness (:meth:`BearingNoise.sample` draws per reading); ``compass``: the vehicle's
     heading reference, by which a world-frame reading is turned from the body frame (its
-    bias is in the reading, not in ``true_azimuth``).
+    bias is in the reading, not in ``true_azimuth``); ``errors``: its unmodelled errors
+    (:class:`SensorErrors`; none by default). ``compass`` may be replaced between readings
+    (a drifting compass).
     """
 
-    def __init__(self, source, frame: str, rng: np.random.Generator, compass: Compass = Compass()) -> None:
+    def __init__(self, source, frame: str, rng: np.random.Generator, compass: Compass = Compass(),
+                 errors: SensorErrors = SensorErrors()) -> None:
         if frame not in FRAMES:
             raise InputError(f"goniometer frame must be one of {FRAMES}, got {frame!r}")
         self.source = np.asarray(source, dtype=float)
         self.frame = frame
         self.compass = compass
+        self.errors = errors
         self._rng = rng
         self._seq = 0
+        self._burst_left = 0          # outliers still to come in the current burst
 
     def true_bearing(self, position, heading: float) -> float:
         """Error-free reading at the true pose (rad, in ``self.frame``)."""
@@ -128,7 +156,7 @@ class Goniometer:
         if not isinstance(noise, BearingNoise):
             raise InputError(f"goniometer noise must be a BearingNoise, got {noise!r}")
         truth = self.true_bearing(position, heading)
-        err = noise.sample(self._rng)
+        err = self._error(noise)
         # world frame: the body-frame angle (truth - heading) turned by the compass's heading
         shown = truth if self.frame == "body" else self.compass.reads(truth)
         # the wire demands sigma > 0: an error-free sensor (bound 0) reports a tiny sigma
@@ -137,6 +165,23 @@ class Goniometer:
                                  seq=self._seq)
         self._seq += 1
         return reading
+
+    def _error(self, noise: BearingNoise) -> float:
+        """One error draw (rad) of the world's error: ``noise`` with :attr:`errors` applied, in
+        as many draws as ``noise.sample`` makes (so a seeded stream stays aligned)."""
+        x = self.errors
+        drawn = noise if x.noise_scale == 1.0 else replace(noise, std=noise.std * x.noise_scale)
+        if x.burst > 1 and drawn.outlier_rate > 0.0:
+            err = replace(drawn, outlier_rate=0.0).sample(self._rng)       # then the coin and the wrong value
+            coin, wrong = float(self._rng.random()), float(self._rng.uniform(-math.pi, math.pi))
+            if self._burst_left == 0 and coin < drawn.outlier_rate / x.burst:
+                self._burst_left = x.burst
+            if self._burst_left > 0:
+                self._burst_left -= 1
+                err = wrong
+        else:
+            err = drawn.sample(self._rng)
+        return err + x.bias if x.bias else err
 
 
 class CameraSensor:
@@ -148,19 +193,19 @@ class CameraSensor:
     panorama). ``model``: a camera model of :mod:`robustloc.bridges.camera`
     (``Equirectangular360()`` by default). The header's ``heading`` is the robot's
     believed heading (what it would report), rad, world frame. ``compass``: as the
-    :class:`Goniometer`'s (a north-up panorama is turned by its heading).
+    :class:`Goniometer`'s (a north-up panorama is turned by its heading); ``errors`` too.
     """
 
     def __init__(self, source, frame: str, rng: np.random.Generator, model: Any = None,
-                 compass: Compass = Compass()) -> None:
+                 compass: Compass = Compass(), errors: SensorErrors = SensorErrors()) -> None:
         self.model = model if model is not None else Equirectangular360()
-        self._gonio = Goniometer(source, frame, rng, compass)
+        self.goniometer = Goniometer(source, frame, rng, compass, errors)
         self._rng = rng
 
     def capture(self, vehicle: int, time: float, position, heading: float, noise: BearingNoise,
                 reported_heading: float | None = None) -> tuple[BearingReading, bytes]:
         """(the reading the picture shows, encoded frame bytes) at the true pose."""
-        reading = self._gonio.measure(vehicle, time, position, heading, noise)
+        reading = self.goniometer.measure(vehicle, time, position, heading, noise)
         image = render_frame(reading.azimuth, self.model, self._rng)
         meta = FrameMeta(time=float(time), vehicle=vehicle, camera=self.model, frame=reading.frame,
                          heading=None if reported_heading is None else float(reported_heading), seq=reading.seq)
