@@ -174,9 +174,10 @@ class Scenario(MissionModel):
         if not isinstance(self.steps, int) or isinstance(self.steps, bool) or not 1 <= self.steps <= MAX_STEPS:
             raise ConfigError(f"scenario {self.name!r}: steps must be an integer in 1..{MAX_STEPS}, got {self.steps!r}")
         _check_start_range(self.source, self.start, f"scenario {self.name!r}: start")
-        if not isinstance(self.outlier_burst, int) or isinstance(self.outlier_burst, bool):
+        if not float(self.outlier_burst).is_integer():      # in range already (NUMERIC_KEYS); 8.0 is 8
             raise ConfigError(f"scenario {self.name!r}: outlier_burst must be an integer in [1, 1000] bearings, "
                               f"got {self.outlier_burst!r}")
+        object.__setattr__(self, "outlier_burst", int(self.outlier_burst))
         if self.bearing_std * self.bearing_noise_scale > BEARING_STD_MAX:
             raise ConfigError(f"scenario {self.name!r}: bearing_noise_scale {self.bearing_noise_scale:g} makes the true "
                               f"bearing std {math.degrees(self.bearing_std * self.bearing_noise_scale):.3g} deg, "

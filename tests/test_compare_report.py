@@ -367,7 +367,8 @@ def test_figures_of_a_comparison_with_nothing_paired_warn_nothing(tmp_path, stra
 
 BAD_VALUES = {"step": 0, "step_rel_bound": 1.5, "heading_bound_deg": 400, "bearing_bound_deg": 400,
               "bearing_dof": 2, "outlier_rate": 1, "model_sigma": -1, "start_heading_deg": 1e308,
-              "compass_bias_deg": -200}
+              "compass_bias_deg": -200, "bearing_noise_scale": 0, "bearing_bias_deg": 181, "outlier_burst": 0,
+              "step_scale_error": 0.6, "heading_drift_deg": -11, "bearing_lag_steps": -0.5}
 
 
 @pytest.mark.parametrize("key", list(NUMERIC_KEYS))
