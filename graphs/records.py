@@ -21,7 +21,7 @@ from robustloc.errors import InputError, ObservabilityError
 from robustloc.graphs.archive import Rows
 from robustloc.graphs.criteria import angular_spread, pseudo_linear_estimate, uncertainty_covariance
 from robustloc.graphs.factors import ODOMETRY_STD_FLOOR, ROBUST_LOSSES
-from robustloc.graphs.models import MotionNoise, check_angle, check_point, wrap_angle
+from robustloc.graphs.models import MotionNoise, azimuth, check_angle, check_point, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -443,6 +443,24 @@ class EstimatorBase:
             pos.append(poses[i, :2])
             az_w.append(m[i])
         return pos.array.copy(), az_w.array[:, 0].copy()
+
+    def bearing_residual_ms(self, source) -> float:
+        """The mean of ``z_k^2``, ``z_k = wrap(azimuth(source, u_k) - m_k) / sigma_k``, over the
+        bearings not refused as outliers (``outlier_indices``, the graph estimator's gate), at
+        ``source`` (m) and the latest pose estimates: a check of the bearing noise model that
+        needs no truth. About 1 when the bearings' std is the one they report (a little less:
+        the estimate is fitted to them), about (true / reported std)^2 when it is not; a
+        fixed bearing offset, a late stamp or a drifting compass the fit absorbs, so it does
+        not see them (docs/science.md, when the model is wrong). nan without bearings."""
+        u, m = self.bearing_arrays()
+        keep = np.ones(len(m), dtype=bool)
+        refused = [i for i in getattr(self, "outlier_indices", ()) if i < len(m)]
+        keep[refused] = False
+        if not keep.any():
+            return math.nan
+        s = check_point(source, "source")
+        z = wrap_angle(azimuth(s, u[keep]) - m[keep]) / self.bearings.array[keep, 4]
+        return float(np.mean(z * z))
 
     def pose(self, vehicle: int) -> np.ndarray:
         """Latest pose estimate (x, y, theta) of ``vehicle``."""

@@ -121,6 +121,10 @@ class RunResult:
     #: restarts from the records because the gate refused most new bearings (the graph
     #: estimator's ``restarts``; 0 for the implicit one)
     gate_restarts: int = 0
+    #: the estimator's mean squared normalised bearing residual at its last source estimate
+    #: (graphs.records.EstimatorBase.bearing_residual_ms: about 1 when the bearing noise model
+    #: is right; no truth needed); nan unless the source is observable at the last step
+    residual_ms: float = math.nan
 
 
 def run_seed(seed: int, run: int) -> np.random.SeedSequence:
@@ -402,10 +406,12 @@ def _simulate_run(spec: RunSpec) -> RunResult:
                      ex, ey, err, int(bool(snap is not None and snap.observable)), *vehicle_cols[0],
                      crlb.sqrt_trace(), nees, info_bound(crlb.info)))
         paths.extend((spec.strategy, spec.run, k, i + 1, *vehicle_cols[i]) for i in range(n))
-    model = bound = math.nan
+    model = bound = residual = math.nan
     if not crash:
         model = bound = graph_bound(est, src, true_poses)
         if model_floors(scn.bearing_std, motion, step):
             bound = true_noise_bound(scn, est, src, true_poses)
+        if snap is not None and snap.source is not None and snap.observable:    # not at a placeholder
+            residual = est.bearing_residual_ms(snap.source)
     return RunResult(spec, tuple(rows), time.perf_counter() - t0, failures, time.process_time() - c0, crash,
-                     planner_errors, tuple(paths), bound, model, int(getattr(est, "restarts", 0)))
+                     planner_errors, tuple(paths), bound, model, int(getattr(est, "restarts", 0)), residual)

@@ -22,7 +22,9 @@ headings in rad):
   the floored model's graph at truth; ``crlb_kind``: "bound" only for Gaussian bearing noise,
   else "gaussian-equivalent", :func:`bound_kind`), NEES of the estimator
   against its own covariance and its chi-square test over runs (``nees_test``:
-  :func:`robustloc.sim.stats.nees_test`), runtime per run, steps to reach 5 % and 2 % of the initial
+  :func:`robustloc.sim.stats.nees_test`), the mean over runs of the final normalised bearing
+  residual (``bearing_residual_ms``, the check without the truth a service could make:
+  ``EstimatorBase.bearing_residual_ms``, about 1 when the bearings' std is the told one), runtime per run, steps to reach 5 % and 2 % of the initial
   range; ``paired``: per checkpoint, the statistics of the per-run error against the
   baseline's in the same run (:func:`robustloc.sim.stats.paired_comparison`: median ratio,
   median difference with their order-statistic CIs, win rate with its exact CI, Wilcoxon signed-rank p, its Holm
@@ -162,10 +164,12 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     planner_errors = {s: 0 for s in config.strategies}
     graph_bounds = {s: np.full(config.runs, np.nan) for s in config.strategies}
     model_bounds = {s: np.full(config.runs, np.nan) for s in config.strategies}
+    residuals = {s: np.full(config.runs, np.nan) for s in config.strategies}
     floors = model_floors(scn.bearing_std, scn.motion_noise, scn.step)
     for res in results:
         graph_bounds[res.spec.strategy][res.spec.run] = res.graph_bound
         model_bounds[res.spec.strategy][res.spec.run] = res.model_bound
+        residuals[res.spec.strategy][res.spec.run] = res.residual_ms
         seconds[res.spec.strategy].append(res.seconds)
         cpu[res.spec.strategy].append(res.cpu_seconds)
         failures[res.spec.strategy] += res.failures
@@ -223,6 +227,9 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         entry["nees_test"] = {"n": test["n"], "missing": test["missing"], "band": [_num(v) for v in test["band"]],
                               "p_over": _num(test["p_over"]), "p_under": _num(test["p_under"]), "p": _num(test["p"]),
                               "verdict": test["verdict"]}
+        rf = residuals[s][np.isfinite(residuals[s])]     # the truth-free check of the bearing noise model
+        entry["bearing_residual_ms"] = _num(np.mean(rf)) if rf.size else None
+        entry["bearing_residual_ms_ci"] = [_num(v) for v in mean_ci(rf, rng)]
         entry["estimator_failures"] = failures[s]
         entry["estimator_exceptions"] = len(crashes[s])
         entry["estimator_exception_examples"] = crashes[s][:3]
@@ -750,8 +757,8 @@ def markdown(summary: dict, command: str) -> str:
                  "the lower end" if summary["runs"] < P95_UPPER_RUNS else "") + "."), "",
              "| strategy | " + " | ".join(f"median err @{c}" for c in cps) + f" | mean err @{last} | p95 err @{last} "
              f"| divergent | final dist / initial | RMSE/√trCRLB known positions{bound_tag} "
-             f"| RMSE/√trCRLB graph at truth{bound_tag} | NEES (2 ideal) | NEES test | s/run |",
-             "|---|" + "---|" * (len(cps) + 9)]
+             f"| RMSE/√trCRLB graph at truth{bound_tag} | NEES (2 ideal) | NEES test | bearing residual (1 ideal) | s/run |",
+             "|---|" + "---|" * (len(cps) + 10)]
     scale = summary["initial_range"]
     for s, e in per.items():
         med = [_metres(e["median_error"][c], e["median_error_ci"][c], scale) for c in cps]
@@ -763,7 +770,8 @@ def markdown(summary: dict, command: str) -> str:
                      f"{_metres(e['p95_error'][last], e['p95_error_ci'][last], scale)} | "
                      f"{e['divergent_runs']} | {_f(e['final_distance_ratio'], 3)} | "
                      f"{_bound_cell(e, 'crlb', summary['runs'])} | {_bound_cell(e, 'graph_bound', summary['runs'])} | "
-                     f"{_f(e['nees'], 2)} | {_nees_cell(e.get('nees_test'))} | {_f(e['runtime_per_run_s'], 3)} |")
+                     f"{_f(e['nees'], 2)} | {_nees_cell(e.get('nees_test'))} | {_f(e.get('bearing_residual_ms'), 2)} | "
+                     f"{_f(e['runtime_per_run_s'], 3)} |")
     floors = summary.get("model_floors") or []
     if floors:
         lines += ["", "**The scenario's noise is below the estimator's floors** (docs/estimator.md), so the "
@@ -870,7 +878,11 @@ def markdown(summary: dict, command: str) -> str:
                "NEES test: the sum over the n runs with a covariance is chi² with 2n dof if the covariance is "
                "right; two-sided p, overconfident / underconfident when p < 0.05 (band of the mean NEES "
                "in summary.json); each strategy's test at 5 % on its own, not adjusted across strategies, "
-               "so about one in twenty consistent estimators is flagged by chance. "
+               "so about one in twenty consistent estimators is flagged by chance. Bearing residual: the mean "
+               "over runs of the estimator's mean squared normalised bearing residual at its final estimate, "
+               "the check a service can make without the truth: about 1 when the bearings' std is the one "
+               "configured, about (true / configured)² when not; a bearing offset, a late stamp or a drifting "
+               "compass leave it near 1 while NEES grows (docs/science.md, when the model is wrong). "
                + bounds_text(summary.get("bearing_noise")) + ": *known positions*, J = Σ g gᵀ/σ_m² at the "
                "true source over the true positions (runs.csv's crlb), which ignores the odometry; *graph at truth*, "
                "the source marginal of the run's whole factor graph (start priors, odometry, every bearing) "

@@ -204,6 +204,38 @@ def test_the_comparison_names_the_errors_and_its_nees_test_finds_bearings_noisie
     assert "Unmodelled errors of the world: bearing_noise_scale = 2" in text
     entry = told_half.summary["strategies"]["identification-d"]
     assert entry["nees_test"]["verdict"] == "overconfident" and entry["nees"] > 4.0
+    # the truth-free check sees it too: the residuals are twice the std they report
+    assert 3.0 < entry["bearing_residual_ms"] < 5.0
+    assert "| bearing residual (1 ideal) |" in text
     plain = compare(PAPER, runs=2, steps=3, strategies="identification-d", out=tmp_path / "p", figures=False)
     assert "model_errors" not in plain.summary
+    # 3 steps: the source never entered, its placeholder is no estimate to check the bearings against
+    assert plain.summary["strategies"]["identification-d"]["bearing_residual_ms"] is None
     assert "Unmodelled errors" not in (tmp_path / "p" / "summary.md").read_text()
+
+
+def test_the_bearing_residual_check_is_the_squared_ratio_of_true_to_told_std():
+    """Without the truth: an estimator's mean squared normalised residual is about 1 when its
+    bearings' std is the told one, about 1/4 and 4 when it is half and twice; a fixed 3 deg
+    bearing offset it does not see (the fit absorbs it), though the estimate is off."""
+    import robustloc.sim.compare_run as compare_run
+
+    made, make = [], compare_run.make_estimator
+
+    def capture(*args, **kwargs):
+        made.append(make(*args, **kwargs))
+        return made[-1]
+
+    def check(scn, run):
+        made.clear()
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(compare_run, "make_estimator", capture)
+            res = simulate_run(RunSpec(scn, "identification-d", "graph", run, 0, 120))
+        assert res.residual_ms == made[0].bearing_residual_ms(res.rows[-1][7:9])
+        return res.residual_ms
+
+    for run in range(3):
+        assert 0.7 < check(PAPER, run) < 1.3
+        assert 0.15 < check(PAPER.with_(bearing_noise_scale=0.5), run) < 0.35
+        assert 2.8 < check(PAPER.with_(bearing_noise_scale=2.0), run) < 5.2
+        assert 0.7 < check(PAPER.with_(bearing_bias_deg=3.0), run) < 1.3
