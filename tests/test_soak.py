@@ -1,7 +1,8 @@
 """Bounded soak: several realtime SITL rovers taking bearings at full rate
 (SIM_BRG_RATE 50 Hz each, plus one per arrival) while the service drives all of them over
 real Zenoh. Memory (RSS) stays bounded, no valid bearing is dropped (each one the rovers
-published is in the journal), latency publish -> durable in the journal p99 reported.
+published is in the journal), latency publish -> durable in the journal p99 bounded on the
+process's CPU clock (:class:`CpuClock`) and reported on the wall clock too.
 
 CI: ~30 s; ``--nightly`` / ROBUSTLOC_NIGHTLY=1: 10 minutes.
 """
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from conftest import open_zenoh_pair, wait_until
+from conftest import open_zenoh_pair, wait_progressing
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
@@ -28,6 +29,60 @@ from robustloc.sim.sitl import SitlConfig, SitlVehicle
 PAPER = load_scenario("paper-2016")
 VEHICLES = (1, 2, 3)
 RATE_HZ = 50
+#: publish -> durable p99 bound, ms of the soak process's CPU time
+LATENCY_CPU_MS = 1000.0
+
+
+class CpuClock:
+    """The soak process's CPU time (all its threads: the service and its rovers) against the
+    wall clock, sampled every ``period`` s by a thread of its own, so that a wall time
+    stamped elsewhere (the journal writer's) reads as the CPU time the process had had by
+    then (:meth:`at`). On a shared machine the process is off the CPU for whole seconds
+    (docs/testing.md): its wall latency then measures the machine. The CPU time between a
+    bearing's publication and its durability is the work the process did meanwhile, which a
+    service that falls behind its input (a growing queue, a step costlier than the bearings'
+    period) lengthens on this clock as on the wall's.
+
+    Its thread is also the run's ping: woken every ``period`` s, as a rover is for its next
+    bearing, it ticks less often when the machine keeps the process off the CPU (and a rover
+    skips the bearings it was late for): :meth:`ticked`."""
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self._samples: list[tuple[float, float]] = [(time.time(), time.process_time())]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="cpu-clock", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            self._samples.append((time.time(), time.process_time()))
+
+    def __enter__(self) -> "CpuClock":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._samples.append((time.time(), time.process_time()))
+
+    def at(self, wall: np.ndarray) -> np.ndarray:
+        """The process's CPU time (s) at the Unix times ``wall``, linear between samples (a
+        gap between two is a stretch off the CPU, over which the clock hardly moves)."""
+        w, c = np.array(self._samples).T
+        return np.interp(wall, w, c)
+
+    def ticked(self, since: float, until: float) -> float:
+        """The clock thread's ticks between the Unix times ``since`` and ``until`` over those
+        its period allows there (a little under 1 on an idle machine: each tick is late by
+        its own work)."""
+        w = np.array([t for t, _ in self._samples])
+        return float(np.count_nonzero((w > since) & (w <= until))) * self.period / (until - since)
+
+    def share(self) -> float:
+        """CPU s the process had per wall s, over the clock's life."""
+        (w0, c0), (w1, c1) = self._samples[0], self._samples[-1]
+        return (c1 - c0) / (w1 - w0)
 
 
 def rss_mb() -> float:
@@ -54,12 +109,12 @@ def test_soak_several_vehicles_full_rate(tmp_path, nightly):
 def soak(tmp_path: Path, duration: float) -> None:
     pair = open_zenoh_pair()
     config = ServiceConfig(vehicles=VEHICLES, max_steps=0, candidates=72, journal=str(tmp_path / "journal.db"))
-    published: dict[tuple[int, float, float], float] = {}
+    published: dict[tuple[int, float, float], tuple[float, float]] = {}   # (wall, process CPU) at publication
     lock = threading.Lock()
 
     def sink(reading):
         with lock:
-            published[(reading.vehicle, reading.time, reading.azimuth)] = time.time()
+            published[(reading.vehicle, reading.time, reading.azimuth)] = (time.time(), time.process_time())
 
     sims = []
     for i, v in enumerate(VEHICLES):
@@ -71,7 +126,8 @@ def soak(tmp_path: Path, duration: float) -> None:
         sims.append(sim)
     rss: list[tuple[float, float]] = []
     try:
-        with Service(config, session=pair.a) as svc:
+        with CpuClock(1.0 / RATE_HZ) as clock, Service(config, session=pair.a) as svc:
+            streamed = time.time()
             for s in sims:
                 s.start()
             t0 = time.monotonic()
@@ -81,9 +137,11 @@ def soak(tmp_path: Path, duration: float) -> None:
                 time.sleep(1.0)   # sampling period of the memory probe
             for s in sims:
                 s.stop()
+            ping = clock.ticked(streamed, time.time())
             with lock:
                 n_pub = len(published)
-            wait_until(lambda: svc.core.counters["bearing.accepted"] >= n_pub, 10)
+            # the backlog a loaded machine left drains for as long as it shrinks
+            wait_progressing(lambda: svc.core.counters["bearing.accepted"], n_pub, stall=10)
             state = svc.core.state()
             dropped = svc.dropped
     finally:
@@ -102,16 +160,25 @@ def soak(tmp_path: Path, duration: float) -> None:
                          [r["reason"] for r in state.get("rejections", [])])
     assert len(rows) == len(journaled)   # none twice
     assert dropped == 0 and state["counters"].get("rejected.bearing", 0) == 0
-    lat = np.array([journaled[k] - published[k] for k in published]) * 1e3
+    keys = list(published)
+    pub_wall, pub_cpu = np.array([published[k] for k in keys]).T
+    durable_wall = np.array([journaled[k] for k in keys])
+    lat = (durable_wall - pub_wall) * 1e3
+    lat_cpu = (clock.at(durable_wall) - pub_cpu) * 1e3
     p50, p99 = np.percentile(lat, [50, 99])
+    c50, c99 = np.percentile(lat_cpu, [50, 99])
     # memory: the second half of the run grows by less than 40 MB (the graph is fixed-lag)
     half = [m for t, m in rss if t >= duration / 2]
     growth = max(half) - min(half)
     steps = state["mission"]["steps"]
     print(f"\nsoak {duration:.0f} s, {len(VEHICLES)} vehicles: {len(published)} bearings "
-          f"({len(published) / duration:.0f}/s), steps {steps}, latency p50 {p50:.1f} ms p99 {p99:.1f} ms, "
-          f"RSS {rss[0][1]:.0f} -> {rss[-1][1]:.0f} MB (second-half growth {growth:.1f} MB)")
-    assert len(published) >= 0.5 * len(VEHICLES) * RATE_HZ * duration
+          f"({len(published) / duration:.0f}/s), steps {steps}, latency p50 {p50:.1f} ms p99 {p99:.1f} ms "
+          f"(CPU clock p50 {c50:.1f} ms p99 {c99:.1f} ms; {clock.share():.2f} CPU s a wall s, ping "
+          f"{ping:.2f} of its ticks, "
+          f"load {os.getloadavg()[0]:.1f}), RSS {rss[0][1]:.0f} -> {rss[-1][1]:.0f} MB (second-half growth {growth:.1f} MB)")
+    # the rovers streamed: half their stationary bearings, of those the machine let a thread
+    # woken at their rate take (the ping's share of its ticks)
+    assert len(published) >= 0.5 * len(VEHICLES) * RATE_HZ * duration * ping, ping
     assert all(n > 0 for n in steps.values())
     assert growth < 40.0, rss
-    assert p99 < 1000.0
+    assert c99 < LATENCY_CPU_MS, (c99, p99)
