@@ -439,24 +439,36 @@ def test_only_a_journals_recorded_mission_read_for_a_replay_keeps_a_heading_boun
             MissionModel.from_mapping(bad, "m", heading_limit=False)
 
 
+#: the heading-bound test's runs at the limit and at 2.5 x it, and its levels: chi-square
+#: p-values of the NEES sum (robustloc.sim.stats.nees_test) below which the runs are called
+#: overconfident / underconfident (docs/testing.md: the false-alarm rates they give)
+HEADING_RUNS_AT, HEADING_RUNS_PAST = 20, 60
+HEADING_P_OVER, HEADING_P_UNDER = 1e-3, 1e-4
+
+
 @pytest.mark.slow
 def test_the_first_order_odometry_model_is_consistent_at_the_heading_bound_limit_and_not_past_it(tmp_path, monkeypatch):
-    """The measurement behind MAX_HEADING_BOUND_DEG (docs/estimator.md): 20 runs of
-    identification-d at the limit pass the NEES test; at 2.5 x the limit (the refusal lifted
-    here only) the same runs are overconfident."""
+    """The measurement behind MAX_HEADING_BOUND_DEG (docs/estimator.md): identification-d's
+    final NEES over 20 runs at the limit is neither overconfident (p_over of the chi-square
+    sum >= 1e-3) nor underconfident (p_under >= 1e-4); at 2.5 x the limit (the refusal lifted
+    here only) 60 runs are overconfident (p_over < 1e-3). Over 600 runs a side, drawn into
+    sets of these sizes, a random stream fails the first in 3e-4 of the sets and the second
+    in 5e-5 (docs/testing.md), where the 5 % two-sided verdict failed one in ten."""
     import robustloc.graphs.mission as mission
     from robustloc import scenario_files
 
     paper = load_scenario("paper-2016")
     limit = mission.MAX_HEADING_BOUND_DEG
-    at = compare(paper.with_(name="at", heading_bound_deg=limit), runs=20, strategies="identification-d",
+    at = compare(paper.with_(name="at", heading_bound_deg=limit), runs=HEADING_RUNS_AT, strategies="identification-d",
                  figures=False, out=tmp_path / "at")
-    assert at.summary["strategies"]["identification-d"]["nees_test"]["verdict"] == "consistent"
+    test = at.summary["strategies"]["identification-d"]["nees_test"]
+    assert test["n"] == HEADING_RUNS_AT and test["p_over"] >= HEADING_P_OVER and test["p_under"] >= HEADING_P_UNDER, test
     monkeypatch.setattr(mission, "MAX_HEADING_BOUND_DEG", 180.0)
     monkeypatch.setitem(scenario_files.NUMERIC_KEYS, "heading_bound_deg", (0.0, True, 180.0, True, "deg"))
-    past = compare(paper.with_(name="past", heading_bound_deg=2.5 * limit), runs=20, strategies="identification-d",
-                   figures=False, out=tmp_path / "past")
-    assert past.summary["strategies"]["identification-d"]["nees_test"]["verdict"] == "overconfident"
+    past = compare(paper.with_(name="past", heading_bound_deg=2.5 * limit), runs=HEADING_RUNS_PAST,
+                   strategies="identification-d", figures=False, out=tmp_path / "past")
+    test = past.summary["strategies"]["identification-d"]["nees_test"]
+    assert test["n"] == HEADING_RUNS_PAST and test["p_over"] < HEADING_P_OVER, test
 
 
 @pytest.mark.parametrize("flags, message", [
