@@ -36,6 +36,7 @@ from robustloc.sim.sitl import SitlConfig, SitlVehicle
 BURST = 12_000   # bearings: three batches' worth (DRAIN_BATCH), or six queues' of SHALLOW
 SHALLOW = 2048   # inputs: a queue the burst overfills, so that it pushes back
 REORDER_WINDOW = 10.0   # s of the vehicle's clock (see the burst test's config)
+CHUNK = 1000     # bearings of the burst stamped at one instant (see the burst test)
 
 
 def open_pair() -> ZenohPair:
@@ -60,17 +61,17 @@ def refusals(svc: Service) -> dict:
             "reasons": sorted({r.reason for r in svc.core.rejections})[:5]}
 
 
-def burst_bearings(svc: Service, n: int, sensor: str = "burst") -> list[bytes]:
+def burst_bearings(svc: Service, n: int, sensor: str = "burst", first_seq: int = 1) -> list[bytes]:
     """``n`` bearings of the source from where vehicle 1 stands, at its newest telemetry
     time, with the scenario's bounded-uniform noise (what a camera replaying a buffer
-    taken while standing would send)."""
+    taken while standing would send), numbered from ``first_seq``."""
     vs = svc.core.vehicles[1]
     x, y = vs.belief[:2]
     src = PRESETS["paper-2016"].source
     az = math.atan2(src[1] - y, src[0] - x)
-    noise = np.random.default_rng(7).uniform(-0.17, 0.17, n)
+    noise = np.random.default_rng([7, first_seq]).uniform(-0.17, 0.17, n)
     return [Bearing(vehicle=1, time=vs.telemetry_time, azimuth=az + float(e), frame="world", sigma=0.1,
-                    sensor=sensor, seq=1 + i).to_bytes() for i, e in enumerate(noise)]
+                    sensor=sensor, seq=first_seq + i).to_bytes() for i, e in enumerate(noise)]
 
 
 def _ranged(snap) -> bool:
@@ -93,11 +94,13 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
     pair = open_pair()
     # the default heartbeat_timeout (3 s): the SITL beats at 1 Hz, and on a loaded machine two
     # of its heartbeats may arrive up to 3 s apart (asserted below) with nothing holding them.
-    # The burst is stamped at one instant of the vehicle's clock while its own goniometer goes
-    # on: a live bearing put amid the burst and newer than the stamp by more than
-    # reorder_window makes the service refuse the rest of the burst as out of order (by
-    # design, counted). On a loaded machine building and putting the burst takes longer than
-    # the default 1 s, so the window is REORDER_WINDOW: this test is about the link, not the window
+    # The mission goes on while the burst drains, and its own goniometer with it: a live bearing
+    # put amid the burst and newer than the burst's stamp by more than reorder_window makes the
+    # service refuse the rest of it as out of order (by design, counted). So the burst is put
+    # in CHUNKs, each stamped at the vehicle's newest telemetry time when it is built (a camera
+    # replaying its buffer a chunk at a time), and the window is REORDER_WINDOW: a chunk puts
+    # in well under it, where the whole burst, stamped at one instant, took more than 10 s to
+    # put on a loaded machine. This test is about the link, not the window
     config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
                            heartbeat_timeout=3.0, reorder_window=REORDER_WINDOW)
     sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=False), session=pair.b)
@@ -123,7 +126,6 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
             link.send = watched_send
             c = svc.core.counters
             accepted, steps = c["bearing.accepted"], svc.core.vehicles[1].steps
-            payloads = burst_bearings(svc, BURST)
             # the vehicle's own session: its MAVLink frames and the bearings share one link
             pub = pair.b.declare_publisher(keys.bearing("robustloc", 1), congestion_control=zenoh.CongestionControl.BLOCK)
             saw_behind = threading.Event()
@@ -144,8 +146,9 @@ def test_a_burst_on_the_vehicles_own_session_keeps_the_vehicle_and_every_bearing
 
             watcher = threading.Thread(target=watch, daemon=True)
             watcher.start()
-            for p in payloads:
-                pub.put(p)
+            for first in range(1, BURST + 1, CHUNK):
+                for p in burst_bearings(svc, min(CHUNK, BURST + 1 - first), first_seq=first):
+                    pub.put(p)
             # as long as it drains (a loaded machine slows it); a count that stops names the refusals, if any
             assert wait_progressing(lambda: c["bearing.accepted"] - accepted, BURST, stall=60), \
                 (c["bearing.accepted"] - accepted, refusals(svc))
