@@ -6,6 +6,9 @@
 
 The session is robustloc's own (:func:`robustloc.bridges.zenoh_session.open_session`): peer
 mode, multicast scouting off, no listener, connected to each ``--connect`` and nothing else.
+Bearings go out on robustloc's bearing publisher
+(:func:`robustloc.bridges.zenoh_session.declare_bearing_publisher`), which keeps the last of
+them for a service that was down when they were taken; a sensor of your own uses it too.
 Zenoh peers do not route for each other, so a stand-in below that reads another process's
 samples connects to that process too (it listens: ``--zenoh-listen``), not only to the service.
 
@@ -13,11 +16,9 @@ A real sensor replaces :func:`read_sensor` (one azimuth, rad, from +x = north to
 east in ``world`` frame, or from the vehicle's heading in ``body`` frame). Each bearing is
 stamped with the sensor computer's Unix time (``"clock": "unix"``); the service ties it to
 the vehicle's boot clock through the vehicle's SYSTEM_TIME, so this computer's clock must be
-synchronised with the autopilot's GPS time (NTP or PPS), to a few ms. Bearings go out through
-the project's bearing publisher (:func:`robustloc.bridges.zenoh_session.declare_bearing_publisher`):
-one put before the service's subscription reached this session, or while the service is down,
-comes back to it from the cache. Start it after the service: a bearing taken before the
-service heard the vehicle is handed over too, and refused, counted (nothing places it).
+synchronised with the autopilot's GPS time (NTP or PPS), to a few ms. Start it after the
+service: the publisher's cache hands a service started later the bearings taken before it
+heard the vehicle too, and those are refused, counted (nothing places them).
 
 Two stand-ins for a sensor, for trying the chain end to end:
 
@@ -83,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     except RobustlocError as exc:   # a bad locator, a port Zenoh cannot reach: one line
         print(f"bearing_publisher: error: {exc}", file=sys.stderr)
         return 1
+    # robustloc's bearing publisher: it keeps its last bearings, so a service that was down
+    # (restarted mid-step) or cut off gets back those taken meanwhile, and counts any it missed
     pub = declare_bearing_publisher(s, keys.bearing(args.prefix, args.vehicle))
     sent = [0]
     done = threading.Event()

@@ -30,7 +30,7 @@ import numpy as np
 
 from robustloc.bridges.messages import Diagnostics, Estimate, MessageError, Plan, Rejection
 from robustloc.bridges.signing import PayloadKeys
-from robustloc.errors import InputError, RobustlocError
+from robustloc.errors import InputError, RobustlocError, one_line
 from robustloc.graphs.estimator import EstimateSnapshot, gate_restarts_counted, make_estimator
 from robustloc.graphs.policy import Decision, knowledge_from_estimator, next_heading, parse_rule, planner_error_decision
 from robustloc.scenario_files import arrival_tolerance
@@ -119,6 +119,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.world_origin_restored = False
         self.mav = M.MAVLink(None, srcSystem=config.system_id, srcComponent=config.component_id)
         self.counters: Counter = Counter()
+        self._start_vehicle_control()   # its parts (VehicleControl), before the restore below
         #: the newest refusals, each checked once when made: diagnostics carries them as they are
         self.rejections: deque[Rejection] = deque(maxlen=MAX_REJECTIONS)
         #: see DIAGNOSTICS_INTERVAL (0: a message for every refusal)
@@ -167,6 +168,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         on diagnostics, at once if ``key`` had no message for ``diagnostics_interval`` s,
         else coalesced into the next (:meth:`publish_suppressed`)."""
         self.counters[f"rejected.{key}"] += 1
+        reason = one_line(reason)   # what a sender chose is named, not echoed: 50 of these go in each message
         self.rejections.append(Rejection(key=key, reason=reason, time=time.time()))
         log.info("rejected %s: %s", key, reason)
         if not publish:
@@ -575,7 +577,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         """The geodetic point (lat deg, lon deg, alt m) of the world frame's (0, 0): the
         first EKF origin a vehicle sent, kept (the vehicles share one local frame, and it
         does not move) and journaled (a restart restores it), None before any has
-        (:meth:`_on_origin`)."""
+        (:meth:`OriginWatch.on_origin`)."""
         return self.world_frame_origin
 
     def tick(self, now: float) -> None:
@@ -617,10 +619,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             self._release_held(vs, now)
             if vs.link != Link.READY or self.mission != Mission.RUNNING or self.input_behind:
                 continue
-            if vs.report_gate is not None:
+            if vs.reports.gate is not None:
                 # after an outage, its reported destination before any target (_send_target): no
-                # arrival or bearing timeout meanwhile; when the wait ends without a report, _report_gate_open decides
-                if not self._report_gate_open(vs, now):
+                # arrival or bearing timeout meanwhile; when the wait ends without a report, DestinationWatch.gate_open decides
+                if not self.destination_watch.gate_open(vs, now):
                     continue
                 if vs.resume_pending:
                     self._retry_withheld(vs, now)

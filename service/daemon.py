@@ -54,11 +54,12 @@ from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import CLOSE_TIMEOUT, TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
-from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, TransportError
-from robustloc.service.api import health_now, is_urgent, read_only_refusal
+from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, TransportError, shown
+from robustloc.service.api import health_now, is_urgent, read_only_refusal, unread_refusal
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.heap import pin_mmap_threshold
+from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.service.journal import (
     Journal,
     JournalError,
@@ -91,6 +92,9 @@ SIGNING_WINDOW = 10.0
 SIGNING_UNANSWERED = 2
 #: bearings Zenoh's channel holds for the pump thread (see Service._pump_bearings)
 BEARING_CHANNEL = 4096
+#: bearing publishers (Zenoh source ids) whose vehicle the sample-miss listener can name: the
+#: latest heard; a miss of one forgotten is counted without its vehicle ("a sensor")
+BEARING_SOURCES = 4096
 ENQUEUE_POLL = 0.1       # s between a waiting callback's checks that the worker still drains (else it drops)
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 #: the selector parameters each queryable (by the last part of its key) reads; any other
@@ -288,7 +292,8 @@ class Service:
         self.drain_batch = DRAIN_BATCH
         #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
         self.listeners: list[Any] = []
-        self._bearing_sources: dict[str, int] = {}   # a bearing publisher's id -> its vehicle
+        # a bearing publisher's id -> its vehicle, the BEARING_SOURCES latest (any peer can make new ids)
+        self._bearing_sources: collections.OrderedDict[str, int] = collections.OrderedDict()
         #: vehicle -> arrivals (monotonic s, oldest first) of its link's inputs handed to the
         #: worker's queue and not taken yet: appended on the link's thread, taken by the worker
         self._link_inputs: dict[int, collections.deque] = {v: collections.deque() for v in config.vehicles}
@@ -354,6 +359,9 @@ class Service:
             self._refresh_snapshots()
             for name in keys.SERVICE_QUERYABLES:
                 self._declare_queryable(keys.service_queryable(p, name), lambda q, name=name: self._on_query(name, q))
+            # a put (or delete) on a queryable's key does nothing: refused and counted, so a client
+            # that puts its request instead of a get with a payload sees why nothing happened
+            self._subs.append(self.session.declare_subscriber(f"{p}/service/**", self._on_put_to_queryable))
             self._watch_other_services()
             self._token = self.session.liveliness().declare_token(keys.liveliness_service(p))
             self._instance_token = self.session.liveliness().declare_token(
@@ -687,18 +695,16 @@ class Service:
         replies the one error and counts it (``rejected.get``), the others stay silent, so
         one get is one refusal however many queryables its wildcard covers."""
         payload = query.payload
-        if payload is None or not payload.to_bytes():
+        if payload is None or not len(payload):   # (its length: a large payload is not copied to tell)
             return False
         asked = query.key_expr
         if str(asked) == key:
             return False
         first = next((k for k in self._query_keys if k.intersects(asked)), None)
         if first is not None and str(first) == key:
-            shown = str(asked)
-            shown = shown if len(shown) <= 64 else shown[:64] + "..."
             why = str(InputError(f"a get with a payload is a write and needs one queryable's exact key "
                                  f"(such as {keys.service_queryable(self.config.prefix, 'mission')}), "
-                                 f"not {shown!r}: nothing done"))
+                                 f"not {shown(str(asked))}: nothing done"))
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
             self._enqueue_nowait(("refused", "get", why))   # counted by the worker, which owns the counters
         query.drop()
@@ -717,7 +723,7 @@ class Service:
         other, or a vehicle the service does not have, is an error reply counted
         ``rejected.get``); no reply before the first sample. These are reads: a get with a
         payload (a write) is an error reply, counted ``rejected.<topic>``."""
-        if query.payload is not None and query.payload.to_bytes():
+        if query.payload is not None and len(query.payload):
             why = read_only_refusal(topic)
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
             self._enqueue_nowait(("refused", topic, why))   # counted by the worker, which owns the counters
@@ -848,7 +854,11 @@ class Service:
             return
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
         if sample.source_info is not None:   # whose bearings a sample-miss event is about
-            self._bearing_sources[str(sample.source_info.source_id)] = vehicle
+            source = str(sample.source_info.source_id)
+            self._bearing_sources[source] = vehicle
+            self._bearing_sources.move_to_end(source)
+            if len(self._bearing_sources) > BEARING_SOURCES:   # the longest silent is forgotten
+                self._bearing_sources.popitem(last=False)
         self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter(), attachment))
 
     def _on_bearing_miss(self, miss: Any) -> None:
@@ -869,7 +879,26 @@ class Service:
         except zenoh.ZError:
             pass
 
+    def _on_put_to_queryable(self, sample: zenoh.Sample) -> None:
+        """A sample put on ``<prefix>/service/**``, where only queryables are: nothing is done
+        with it (its payload is not read); one counted refusal, ``rejected.put``."""
+        what = "delete" if sample.kind == zenoh.SampleKind.DELETE else "put"
+        why = str(InputError(f"a {what} on {shown(str(sample.key_expr))} does nothing: the service's requests are "
+                             "gets (a get with a payload is a write): nothing done"))
+        self._enqueue_nowait(("refused", "put", why))   # counted by the worker, which owns the counters
+
     def _on_query(self, name: str, query: zenoh.Query) -> None:
+        size = 0 if query.payload is None else len(query.payload)
+        if size > MAX_PAYLOAD:
+            # refused unread at the door: a flood of large requests is neither copied nor held
+            # for the worker (the lane would hold each until its turn); the reply is the one the
+            # worker gave it (an ordinary reply, {"ok": false, ...})
+            why = unread_refusal(name, size)
+            query.reply(keys.service_queryable(self.config.prefix, name),
+                        json.dumps({"ok": False, "error": why}).encode())
+            query.drop()
+            self._enqueue_nowait(("refused", name, why))   # counted by the worker, which owns the counters
+            return
         payload = query.payload.to_bytes() if query.payload is not None else b""
         # reads, answered here and now (whatever the worker's backlog); a payload is the worker's (a write)
         if name in ("state", "health", "config") and not payload:
