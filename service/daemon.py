@@ -69,11 +69,11 @@ from robustloc.service.journal import (
 )
 from robustloc.service.recovery import ProgressHook
 from robustloc.service.vehicles import Link
+from robustloc.service.worker import WATCHDOG, Watchdog
 
 log = logging.getLogger(__name__)
 
 WORKER_TICK = 0.05       # s between periodic checks
-WATCHDOG = 2.0           # s: heartbeat stops if the worker has not looped for this long
 #: inputs waiting for the worker, and their bytes (each input's payloads plus INPUT_OVERHEAD):
 #: the queue is full at either bound, and beyond it Zenoh pushes back. Deep enough that a
 #: camera replaying its buffer (tens of thousands of bearings) waits here, where the vehicle's
@@ -258,10 +258,8 @@ class Service:
         self._counts: collections.deque = collections.deque()
         self._stop = threading.Event()
         self._stopped = threading.Event()
-        self._alive = time.monotonic()
-        #: longest s between two of the worker's loops (an update, a tick's wait, the machine's
-        #: scheduling): how late a verdict the worker gives at its ticks can come
-        self.loop_gap_max = 0.0
+        #: whether the worker loops (counted from its start, refreshed every loop)
+        self.watchdog = Watchdog()
         self._snapshot_lock = threading.Lock()
         self._state: dict[str, Any] = {}
         self._health: dict[str, Any] = {}
@@ -466,10 +464,10 @@ class Service:
         """Why the worker is not working now (empty when it is): it has not looped for
         WATCHDOG s, or it ended; the journal writer has had a write waiting that long."""
         out = []
-        if self._alive < 0:
+        if self.watchdog.ended:
             out.append(f"the worker is not alive (it ended: {self.error!r})")
         elif not self.worker_alive():
-            out.append(f"the worker is not alive (it has not looped for {time.monotonic() - self._alive:.1f} s)")
+            out.append(f"the worker is not alive (it has not looped for {self.watchdog.age():.1f} s)")
         journal = self.journal
         waiting = None if journal is None else journal.write_waiting_s()
         if waiting is not None and waiting > WATCHDOG:
@@ -600,8 +598,8 @@ class Service:
         return TlogWriter(self.tlog_dir / f"vehicle-{vehicle}.tlog")
 
     def worker_alive(self) -> bool:
-        """The worker has looped within the last WATCHDOG s (it refreshes this every loop)."""
-        return time.monotonic() - self._alive < WATCHDOG
+        """The worker has looped within the last WATCHDOG s, or has not started yet (:class:`Watchdog`)."""
+        return self.watchdog.alive()
 
     def waiting_for(self) -> list[int]:
         """Vehicles the service has no live link to (no heartbeat yet, or lost)."""
@@ -762,7 +760,7 @@ class Service:
         update included); only a sample that comes while the service stops, or after its
         worker ended, is dropped (counted in ``dropped``). The service is *behind* from the
         first such wait until its worker next finds the queue empty (:meth:`behind_until`)."""
-        if self._stop.is_set() or self._alive < 0:   # stopping, or the worker has ended: nothing will take it
+        if self._stop.is_set() or self.watchdog.ended:   # stopping, or the worker has ended: nothing will take it
             self.dropped += 1
             return
         try:
@@ -780,7 +778,7 @@ class Service:
                     self._queue.put(item, timeout=ENQUEUE_POLL)
                     return
                 except queue.Full:
-                    if self._stop.is_set() or self._alive < 0:   # stopping, or the worker has ended
+                    if self._stop.is_set() or self.watchdog.ended:   # stopping, or the worker has ended
                         self.dropped += 1
                         return
         finally:
@@ -982,11 +980,9 @@ class Service:
     def _work(self) -> None:
         core = self.core
         try:
-            self._alive = time.monotonic()
+            self.watchdog.start()
             while not self._stop.is_set():
-                looped = time.monotonic()
-                self.loop_gap_max = max(self.loop_gap_max, looped - self._alive)
-                self._alive = looped
+                self.watchdog.beat()
                 try:
                     item = self._queue.get(timeout=WORKER_TICK)
                 except queue.Empty:
@@ -1028,7 +1024,7 @@ class Service:
             self.error = exc
             log.exception("service worker died: %s", exc)
         finally:
-            self._alive = -1e9
+            self.watchdog.end()
             self._drop_left()
 
     def _drop_left(self) -> None:

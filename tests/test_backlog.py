@@ -253,7 +253,7 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
                 polls.append(time.monotonic())
                 behind_while_silent.append(svc.behind_until() == math.inf)
                 flushes.append(1e-3 * svc.core.timings.get("flush_ms", 0.0))
-                stalls.append(time.monotonic() - svc._alive)
+                stalls.append(svc.watchdog.age())
                 return c["vehicle.heartbeat_lost"] >= 1
 
             assert wait_until(lost, 4 * (timeout + grace) + 30), "never declared lost"
@@ -267,10 +267,10 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
             # verdict (their longest in this run, or the worker's longest stall between loops: a
             # loaded machine widens the bound with them), and the ticks' and this poll's period
             gap = max(b - a for a, b in zip(polls, polls[1:]))
-            worker = max(max(flushes), max(stalls), svc.loop_gap_max)   # the worker's own, not only as polled
+            worker = max(max(flushes), max(stalls), svc.watchdog.gap_max)   # the worker's own, not only as polled
             slack = 2.0 * worker + gap + 0.5
             assert timeout < declared - heard <= timeout + grace + slack, (declared - heard, max(flushes), max(stalls),
-                                                                           svc.loop_gap_max, gap)
+                                                                           svc.watchdog.gap_max, gap)
             assert sum(behind_while_silent) > len(behind_while_silent) / 2, "the flood did not hold the service behind"
             assert svc.pushed_back > 0 and svc.dropped == 0
             # the flood ends: the heartbeats that queued behind it before the verdict do not
@@ -445,17 +445,17 @@ def test_an_operators_manual_in_the_steady_heartbeat_taken_after_a_worker_stall_
                     pair.b.get(keys.service_queryable("robustloc", "config"), payload=b'{"candidates": 90}',
                                timeout=1.0)
                     assert wait_until(lambda: svc._next_query > asked and not svc._queries
-                                      and time.monotonic() - svc._alive > 0.3, 10), "the worker did not stick"
+                                      and svc.watchdog.age() > 0.3, 10), "the worker did not stick"
                     if time.monotonic() - guided > 1.2:
                         continue   # a loaded machine took too long: the next heartbeat would follow a silence
                     manual = heartbeat(0, False)   # the operator's, 1 s after the last at most
                     position()
-                    assert wait_until(lambda: time.monotonic() - max(svc._alive, guided) > 2.0, 10)
+                    assert wait_until(lambda: time.monotonic() - max(svc.watchdog.last, guided) > 2.0, 10)
                     taken = vs.hb_wall
                     break
                 finally:
                     os.kill(pid, signal.SIGCONT)
-                    assert wait_until(lambda: svc._queue.empty() and time.monotonic() - svc._alive < 0.3, 20)
+                    assert wait_until(lambda: svc._queue.empty() and svc.watchdog.age() < 0.3, 20)
             else:
                 pytest.fail("the worker never stuck within a second of a heartbeat")
             assert wait_until(lambda: vs.control == "paused-by-operator", 10), (vs.control, vs.boot_like)

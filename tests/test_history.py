@@ -189,7 +189,7 @@ def test_the_service_stops_when_its_history_file_cannot_be_written(tmp_path, sma
             assert wait_until(lambda: svc.error is not None, 60), "the worker did not stop"
             assert isinstance(svc.error, StorageError) and not isinstance(svc.error, JournalError)
             assert "history file" in str(svc.error) and "No space left" in str(svc.error)
-            assert wait_until(lambda: time.monotonic() - svc._alive > WATCHDOG, 10)   # heartbeat quiet
+            assert wait_until(lambda: svc.watchdog.age() > WATCHDOG, 10)   # heartbeat quiet
             assert svc.core.est.step < 200
         m.stop_sims()
     finally:

@@ -247,7 +247,7 @@ def test_service_worker_stops_on_a_journal_failure(tmp_path):
             svc._queue_request("mission", _NoReply(), b'{"command": "start"}')
             assert wait_until(lambda: svc.error is not None, 5)
             assert isinstance(svc.error, JournalError)
-            assert time.monotonic() - svc._alive > WATCHDOG     # the heartbeat thread goes quiet
+            assert svc.watchdog.age() > WATCHDOG     # the heartbeat thread goes quiet
             assert svc.core.mission == "idle"                     # not applied without its journal row
     finally:
         pair.b.close()

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -365,6 +366,58 @@ def test_a_state_read_as_soon_as_the_queryables_are_declared_has_the_whole_state
             state = json.loads(seen[0])
             assert sorted(state["vehicles"]) == ["1"] and state["mission"]["state"] == "idle", state
             assert state["config"] == config.runtime_dict(), state["config"]
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_write_that_comes_after_a_long_restore_and_before_the_worker_runs_is_answered(tmp_path, monkeypatch):
+    """The worker's watchdog counts from the worker's start, not from the service's
+    construction: a journal restore longer than WATCHDOG s leaves no gap in which the
+    worker is taken for stalled and a write that reaches the service before the worker
+    runs (here: while it follows the other services' tokens) is refused for it. The
+    write waits in the requests' lane and is answered once the worker runs."""
+    from robustloc.service.daemon import WATCHDOG
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"))
+    restoring: list[float] = []
+
+    def slow_restore(*_progress):   # the restore's first report: the journal takes this long to load
+        if not restoring:
+            restoring.append(time.monotonic())
+            time.sleep(WATCHDOG + 0.5)
+
+    watch, replies, problems = Service._watch_other_services, [], []
+
+    def write_then_watch(svc):   # the queryables are declared; the worker does not run yet
+        problems.extend(svc.worker_problems())
+        reached = threading.Event()
+        on_query = svc._on_query
+
+        def noted(name, query):
+            on_query(name, query)
+            reached.set()
+
+        svc._on_query = noted
+        key = keys.service_queryable(config.prefix, "mission")
+        asking = threading.Thread(target=lambda: replies.extend(
+            pair.b.get(key, payload=b'{"command": "status"}', timeout=10.0)), daemon=True)
+        asking.start()
+        assert reached.wait(10), "the write did not reach the service"
+        write_then_watch.asking = asking
+        watch(svc)
+
+    try:
+        with Service(config, session=pair.a):   # a journal to restore
+            pass
+        monkeypatch.setattr(Service, "_watch_other_services", write_then_watch)
+        with Service(config, session=pair.a, restore_progress=slow_restore):
+            write_then_watch.asking.join(15)
+        assert restoring and problems == [], problems
+        assert len(replies) == 1 and replies[0].ok is not None, \
+            [r.err.payload.to_bytes() if r.err else r.ok for r in replies]
+        reply = json.loads(replies[0].ok.payload.to_bytes())
+        assert reply["ok"] and reply["mission"]["state"] == "idle", reply
     finally:
         pair.b.close()
         pair.a.close()
