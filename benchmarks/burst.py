@@ -52,7 +52,8 @@ from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing
 from robustloc.bridges.zenoh_session import ZenohSettings, open_session
 from robustloc.service.config import ServiceConfig
-from robustloc.service.daemon import MAX_QUEUE, MAX_QUEUE_BYTES, InputQueue, Service
+from robustloc.service.daemon import MAX_QUEUE, MAX_QUEUE_BYTES, Service
+from robustloc.service.worker import InputQueue
 from robustloc.service.journal import Journal
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
@@ -106,7 +107,7 @@ def run_once(n: int, steps: int, queue_items: int, seed: int) -> dict:
         if rover.stdout.readline().strip() != "ready":
             raise SystemExit("the rover process did not start")
         svc = Service(config, session=a)
-        svc._queue = InputQueue(queue_items, MAX_QUEUE_BYTES)
+        svc.inputs.queue = InputQueue(queue_items, MAX_QUEUE_BYTES)
         with svc:
             core = svc.core
             if not wait(lambda: core.vehicles[1].steps >= steps, 60 + 2 * steps):

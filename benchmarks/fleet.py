@@ -122,7 +122,7 @@ def phase(n: int, seconds: float, rate: float) -> dict:
 
             def probe():
                 while not done.wait(0.05):
-                    depth.append(svc._queue.qsize())
+                    depth.append(svc.inputs.queue.qsize())
 
             th = threading.Thread(target=probe, daemon=True)
             th.start()

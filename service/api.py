@@ -529,7 +529,7 @@ _DECODE_REQUEST = json.JSONDecoder(parse_constant=_no_constant, object_pairs_hoo
 
 #: mission commands that take control away, so only make the service do less: the daemon's
 #: worker takes them at its next step, ahead of the inputs queued before them
-#: (Service._queue_request), and at once among the vehicles' frames (command_order)
+#: (worker.Requests.put), and at once among the vehicles' frames (command_order)
 URGENT_COMMANDS = ("pause", "stop")
 
 

@@ -34,7 +34,6 @@ finishes the current update, flushes the journal and closes the session.
 
 from __future__ import annotations
 
-import collections
 import json
 import logging
 import math
@@ -55,7 +54,7 @@ from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import CLOSE_TIMEOUT, TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
 from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, TransportError
-from robustloc.service.api import health_now, is_urgent, read_only_refusal
+from robustloc.service.api import health_now, read_only_refusal
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.heap import pin_mmap_threshold
@@ -69,19 +68,18 @@ from robustloc.service.journal import (
 )
 from robustloc.service.recovery import ProgressHook
 from robustloc.service.vehicles import Link
-from robustloc.service.worker import WATCHDOG, Watchdog
+from robustloc.service.worker import WAKE, WATCHDOG, CommandOrder, Inputs, Requests, Watchdog
 
 log = logging.getLogger(__name__)
 
 WORKER_TICK = 0.05       # s between periodic checks
-#: inputs waiting for the worker, and their bytes (each input's payloads plus INPUT_OVERHEAD):
+#: inputs waiting for the worker, and their bytes (each input's payloads plus worker.INPUT_OVERHEAD):
 #: the queue is full at either bound, and beyond it Zenoh pushes back. Deep enough that a
 #: camera replaying its buffer (tens of thousands of bearings) waits here, where the vehicle's
 #: heartbeat goes on being heard, rather than upstream, where a sender's blocked put ends in
 #: Zenoh closing its link; bounded in bytes whatever the inputs' size (64 KiB payloads too)
 MAX_QUEUE = 65536
 MAX_QUEUE_BYTES = 32 << 20
-INPUT_OVERHEAD = 512     # bytes counted for an input beside its payloads (the tuple, a decoded MAVLink message)
 #: inputs the worker takes off the queue before the periodic work, so a backlog goes into
 #: one estimator update (whose cost is mostly per update, not per bearing)
 DRAIN_BATCH = 4096
@@ -91,22 +89,12 @@ SIGNING_WINDOW = 10.0
 SIGNING_UNANSWERED = 2
 #: bearings Zenoh's channel holds for the pump thread (see Service._pump_bearings)
 BEARING_CHANNEL = 4096
-ENQUEUE_POLL = 0.1       # s between a waiting callback's checks that the worker still drains (else it drops)
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 #: the selector parameters each queryable (by the last part of its key) reads; any other
 #: (Zenoh's own, ``_``-prefixed, aside) is refused, not ignored
 SELECTOR_PARAMETERS = {"plan": frozenset({"vehicle"})}
 #: s a liveliness get waits for another service's token on the prefix before the start goes on
 RIVAL_PROBE = 3.0
-#: s a request queued for the worker (a write, a mission status) waits before it is answered
-#: with an error instead (the worker stuck: a stalled journal write); the client waits 10 s
-QUERY_TIMEOUT = 5.0
-#: requests waiting for the worker at most (each also waits at most QUERY_TIMEOUT s); the last
-#: URGENT_RESERVE places are a stop's or a pause's only, so no flood of other requests holds one off
-MAX_REQUESTS = 256
-URGENT_RESERVE = 32
-#: what wakes the worker for a request (an input of no content: nothing handled, never counted)
-_WAKE = ("wake",)
 #: bytes of frames a vehicle's link may hold undecoded (MavlinkLink ``inbox_bytes``, counted as
 #: INBOX_OVERHEAD + each frame's): about 45 000 of a SITL's telemetry frames, 12 minutes of its
 #: 65 frames/s behind a stalled worker; past it the vehicle's telemetry is refused at the door
@@ -114,10 +102,6 @@ _WAKE = ("wake",)
 INBOX_BYTES = 8 << 20
 #: s health stays degraded after a link last refused a frame at its inbox's bound
 INBOX_WINDOW = 60.0
-#: s at most a start or resume waits (and at most backlog_grace) for the frames of its
-#: vehicles that arrived before it and are not taken yet (a link's thread behind): below
-#: QUERY_TIMEOUT and the client's 10 s, so it is answered
-ORDER_WAIT = 3.0
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
 #: what the service publishes; each key also answers a get with its latest sample(s)
 PUBLISHED = ("estimate", "plan", "diagnostics")
@@ -134,36 +118,6 @@ def _published_key(prefix: str, topic: str) -> str:
     return {"estimate": keys.estimate, "plan": keys.plan, "diagnostics": keys.diagnostics}[topic](prefix)
 
 
-
-class InputQueue(queue.Queue):
-    """The worker's input queue, bounded in inputs (``maxsize``) and in bytes (``max_bytes``:
-    each input's bytes payloads plus INPUT_OVERHEAD): full at either bound, so what it holds
-    is bounded whatever the inputs' size. An input larger than the byte bound still goes in
-    when the queue is empty (nothing waits forever)."""
-
-    def __init__(self, maxsize: int, max_bytes: int) -> None:
-        super().__init__(maxsize)
-        self.max_bytes = int(max_bytes)
-        self.bytes = 0
-        self.puts = 0   # inputs ever put: a request waits for the worker to have handled those before it
-
-    @staticmethod
-    def cost(item: tuple) -> int:
-        return INPUT_OVERHEAD + sum(len(x) for x in item if isinstance(x, (bytes, bytearray)))
-
-    def _put(self, item: tuple) -> None:
-        super()._put(item)
-        self.bytes += self.cost(item)
-        self.puts += 1
-
-    def _get(self) -> tuple:
-        item = super()._get()
-        self.bytes -= self.cost(item)
-        return item
-
-    def _qsize(self) -> int:   # what put's full test reads: full at the byte bound too
-        n = len(self.queue)
-        return max(n, self.maxsize) if n and self.bytes >= self.max_bytes else n
 
 class _ZenohOutputs:
     def __init__(self, service: "Service") -> None:
@@ -240,32 +194,21 @@ class Service:
         self._others: set[str] = set()
         self._others_lock = threading.Lock()
         self.withheld = 0   # commands not sent because another service was on the prefix
-        #: requests queued for the worker: id -> (monotonic s it arrived and queued, name, query); the worker or
-        #: the expiry (the heartbeat thread) takes each out, and only the one that does answers it
-        self._queries: dict[int, tuple[float, str, Any]] = {}
-        self._queries_lock = threading.Lock()
-        self._next_query = 0
-        #: the requests' lane, in arrival order: (inputs put before it, a stop or pause, name,
-        #: query, payload, id); the worker takes each once it has handled the inputs put before
-        #: it, and every one up to a stop or pause at its next step (:meth:`_take_requests`)
-        self._requests: collections.deque = collections.deque()
-        self._requests_lock = threading.Lock()
-        self._urgent = 0            # stops and pauses in the lane
-        self._inputs_handled = 0    # inputs the worker took off its queue and handled
-        self.requests_ahead = 0     # requests taken ahead of inputs put before them (with a stop or pause)
-        self._queue: queue.Queue = InputQueue(MAX_QUEUE, MAX_QUEUE_BYTES)
-        #: counts that came while the queue was full (:meth:`_enqueue_nowait`), for the worker
-        self._counts: collections.deque = collections.deque()
         self._stop = threading.Event()
         self._stopped = threading.Event()
         #: whether the worker loops (counted from its start, refreshed every loop)
         self.watchdog = Watchdog()
+        #: what waits for the worker: its input queue, the counts beside it, push-back and being behind
+        self.inputs = Inputs(MAX_QUEUE, MAX_QUEUE_BYTES, lambda: self._stop.is_set() or self.watchdog.ended)
+        #: the requests for the worker, in their lane (answered by it, or by their expiry)
+        self.requests = Requests(self.inputs, self._refuse_query, self.worker_problems)
+        #: starts and resumes waiting (on the worker) for the frames of their vehicles from before them
+        self.order = CommandOrder(config.vehicles, self._undelivered_since, config.backlog_grace)
         self._snapshot_lock = threading.Lock()
         self._state: dict[str, Any] = {}
         self._health: dict[str, Any] = {}
         self.core: ServiceCore | None = None
         self._threads: list[threading.Thread] = []
-        self.dropped = 0
         self.error: BaseException | None = None
         self._switch_interval: float | None = None
         self._refreshed = -math.inf
@@ -275,25 +218,29 @@ class Service:
         self._latest: dict[str, dict[int, bytes]] = {}
         #: vehicle -> monotonic s its autopilot's heartbeat last arrived (written by the link's callback)
         self._heard: dict[int, float] = {}
-        # push-back on the input (see _enqueue, behind_until): callbacks waiting for room now,
-        # the first wait since the worker last found its queue empty, the last catch-up after one
-        self._push_lock = threading.Lock()
-        self._waiting = 0
-        self._behind_since: float | None = None
-        self._caught_up = -math.inf
-        self.pushed_back = 0      # samples that waited for room in the queue (none lost)
         self.drain_batch = DRAIN_BATCH
         #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
         self.listeners: list[Any] = []
         self._bearing_sources: dict[str, int] = {}   # a bearing publisher's id -> its vehicle
-        #: vehicle -> arrivals (monotonic s, oldest first) of its link's inputs handed to the
-        #: worker's queue and not taken yet: appended on the link's thread, taken by the worker
-        self._link_inputs: dict[int, collections.deque] = {v: collections.deque() for v in config.vehicles}
-        #: mission requests that hand vehicles to the service, waiting (on the worker) for the
-        #: frames of theirs that arrived before them (_take_commands), oldest first, and the
-        #: starts and resumes behind them: (arrived, vehicles, name, query, payload, monotonic s
-        #: the worker took it off its queue)
-        self._commands: collections.deque = collections.deque()
+
+    @property
+    def dropped(self) -> int:
+        """Inputs never handled (they came while the service stopped, or after its worker ended)."""
+        return self.inputs.dropped
+
+    @property
+    def pushed_back(self) -> int:
+        """Samples that waited for room in the worker's queue (none lost)."""
+        return self.inputs.pushed_back
+
+    def behind_until(self) -> float:
+        """math.inf while the service is behind on its input, else when it last caught up (:meth:`Inputs.behind_until`)."""
+        return self.inputs.behind_until()
+
+    def _undelivered_since(self, vehicle: int) -> float | None:
+        """The arrival (monotonic s) of the oldest frame of ``vehicle`` its link has not handed on (None: none)."""
+        link = self.links.get(vehicle)
+        return None if link is None else link.undelivered_since()
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Service":
@@ -314,7 +261,7 @@ class Service:
             for v in self.config.vehicles:
                 # decoded on the link's thread, never on Zenoh's; an inbox bounded in bytes only:
                 # Zenoh's callback never waits, and what it delivered within the bound is never
-                # lost (the link's thread waits for room in the worker's queue instead: _enqueue)
+                # lost (the link's thread waits for room in the worker's queue instead: Inputs.put)
                 link = MavlinkLink(self.session, v, side="gcs", prefix=p, source_system=self.config.system_id,
                                    source_component=self.config.component_id, signing=signing,
                                    recv_queue=False, inbox_size=0, inbox_bytes=INBOX_BYTES)
@@ -331,7 +278,7 @@ class Service:
                                     restore_progress=self.restore_progress)
             self.core.heard = self._heard
             self.core.behind_until = self.behind_until
-            self.core.undelivered_since = lambda v: self.links[v].undelivered_since() if v in self.links else None
+            self.core.undelivered_since = self._undelivered_since
             self.core.counter_sources.append(self._link_counters)
             # history + recovery: bearings the vehicles published while this service was down
             # (or a link was cut) are fetched from their publishers' caches; the core skips
@@ -674,7 +621,7 @@ class Service:
         why = str(InputError(f"{key}: selector parameter{'s' if len(unread) > 1 else ''} {', '.join(unread)} "
                              f"not read ({takes}); a write goes in the payload: nothing done"))
         query.reply_err(json.dumps({"ok": False, "error": why}).encode())
-        self._enqueue_nowait(("refused", "get", why))   # counted by the worker, which owns the counters
+        self.inputs.put_nowait(("refused", "get", why))   # counted by the worker, which owns the counters
         return True
 
     def _refused_wildcard_write(self, key: str, query: zenoh.Query) -> bool:
@@ -697,7 +644,7 @@ class Service:
                                  f"(such as {keys.service_queryable(self.config.prefix, 'mission')}), "
                                  f"not {shown!r}: nothing done"))
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
-            self._enqueue_nowait(("refused", "get", why))   # counted by the worker, which owns the counters
+            self.inputs.put_nowait(("refused", "get", why))   # counted by the worker, which owns the counters
         query.drop()
         return True
 
@@ -717,7 +664,7 @@ class Service:
         if query.payload is not None and query.payload.to_bytes():
             why = read_only_refusal(topic)
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
-            self._enqueue_nowait(("refused", topic, why))   # counted by the worker, which owns the counters
+            self.inputs.put_nowait(("refused", topic, why))   # counted by the worker, which owns the counters
             return
         latest = self._latest.get(topic, {})
         want = None
@@ -726,7 +673,7 @@ class Service:
                 want = self._selected_vehicle(query.parameters)
             except InputError as exc:
                 query.reply_err(json.dumps({"ok": False, "error": str(exc)}).encode())
-                self._enqueue_nowait(("refused", "get", str(exc)))
+                self.inputs.put_nowait(("refused", "get", str(exc)))
                 return
         for slot, payload in latest.items():
             if want is None or want == slot:
@@ -751,62 +698,6 @@ class Service:
         return vehicle
 
     # -- callbacks (enqueue only) ----------------------------------------------------------
-    def _enqueue(self, item: tuple) -> None:
-        """Hand an input to the worker, from the service's own threads (a link's, the bearing
-        pump; never Zenoh's, which must not wait). When the queue is full this blocks until
-        there is room: the link's inbox then holds its frames, and the bearing channel fills
-        until Zenoh pushes back on a publisher declared with CongestionControl.BLOCK,
-        instead of anything being dropped. It waits as long as the worker runs (a long
-        update included); only a sample that comes while the service stops, or after its
-        worker ended, is dropped (counted in ``dropped``). The service is *behind* from the
-        first such wait until its worker next finds the queue empty (:meth:`behind_until`)."""
-        if self._stop.is_set() or self.watchdog.ended:   # stopping, or the worker has ended: nothing will take it
-            self.dropped += 1
-            return
-        try:
-            self._queue.put_nowait(item)
-            return
-        except queue.Full:
-            pass
-        with self._push_lock:
-            self._waiting += 1
-            self.pushed_back += 1
-        self._fell_behind()
-        try:
-            while True:
-                try:
-                    self._queue.put(item, timeout=ENQUEUE_POLL)
-                    return
-                except queue.Full:
-                    if self._stop.is_set() or self.watchdog.ended:   # stopping, or the worker has ended
-                        self.dropped += 1
-                        return
-        finally:
-            with self._push_lock:
-                self._waiting -= 1
-
-    def _fell_behind(self) -> None:
-        """The service is behind from now (unless it already was)."""
-        with self._push_lock:
-            if self._behind_since is None:
-                self._behind_since = time.monotonic()
-
-    def behind_until(self) -> float:
-        """math.inf while the service is behind on its input (since the worker last found
-        its queue empty, a callback waited for room in it, inputs may then be waiting
-        upstream, a vehicle's heartbeat among them; or the worker took a whole batch and
-        found more), else the monotonic s it last caught up after being behind (-inf if
-        it never was)."""
-        return math.inf if self._behind_since is not None else self._caught_up
-
-    def _caught_up_now(self) -> None:
-        """The worker found its queue empty: no longer behind, unless a callback waits."""
-        if self._behind_since is None:
-            return
-        with self._push_lock:
-            if self._waiting == 0 and self._queue.empty():
-                self._behind_since, self._caught_up = None, time.monotonic()
-
     def _on_mavlink(self, vehicle: int, msg: Any) -> None:
         """A message of ``vehicle``'s link, on the link's thread, with its arrival (monotonic
         s, stamped by the link on Zenoh's thread as the sample came): its autopilot's
@@ -816,15 +707,15 @@ class Service:
         on when a worker behind on its input took them)."""
         link = self.links.get(vehicle)
         if link is None:   # a frame its link's thread still delivers after the service's teardown
-            self.dropped += 1
+            self.inputs.dropped += 1
             return
         arrived = link.arrived
         if msg.get_type() == "HEARTBEAT" and autopilot.from_autopilot(msg, vehicle, self.config.autopilot_component) \
                 and autopilot.not_rover(msg) is None:   # what the worker takes as its heartbeat (handle_mavlink)
             self._heard[vehicle] = arrived
         # noted before it queues (the worker's queue may be full): a request that came after it waits for it
-        self._link_inputs[vehicle].append(arrived)
-        self._enqueue(("mavlink", vehicle, msg, link.late, arrived))
+        self.order.handed_on(vehicle, arrived)
+        self.inputs.put(("mavlink", vehicle, msg, link.late, arrived))
 
     def _on_station(self, vehicle: int, msg: Any) -> None:
         """Another node's message to ``vehicle`` (on the link's thread): only those that drive
@@ -832,25 +723,25 @@ class Service:
         if autopilot.takeover_by(msg, vehicle) is not None:
             link = self.links.get(vehicle)
             if link is None:
-                self.dropped += 1
+                self.inputs.dropped += 1
                 return
-            self._link_inputs[vehicle].append(link.arrived)
-            self._enqueue(("station", vehicle, msg, link.arrived))
+            self.order.handed_on(vehicle, link.arrived)
+            self.inputs.put(("station", vehicle, msg, link.arrived))
 
     def _on_bearing(self, sample: zenoh.Sample) -> None:
         try:   # only the canonical key is a vehicle's (an ACL on it is not sidestepped by "01")
             vehicle = keys.bearing_vehicle(self.config.prefix, str(sample.key_expr))
         except InputError as exc:
-            self._enqueue(("refused", "bearing", str(exc)))
+            self.inputs.put(("refused", "bearing", str(exc)))
             return
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
         if sample.source_info is not None:   # whose bearings a sample-miss event is about
             self._bearing_sources[str(sample.source_info.source_id)] = vehicle
-        self._enqueue(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter(), attachment))
+        self.inputs.put(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter(), attachment))
 
     def _on_bearing_miss(self, miss: Any) -> None:
         """Zenoh's sample-miss listener: bearings of one sensor it could not recover."""
-        self._enqueue_nowait(("missed", self._bearing_sources.get(str(miss.source)), miss.nb))
+        self.inputs.put_nowait(("missed", self._bearing_sources.get(str(miss.source)), miss.nb))
 
     def _pump_bearings(self, subscriber) -> None:
         """Move bearings from the subscriber's channel to the worker's queue until it is
@@ -861,7 +752,7 @@ class Service:
                 try:
                     self._on_bearing(sample)
                 except Exception as exc:  # noqa: BLE001 - foreign input: refused, never the pump's end
-                    self._enqueue(("refused", "bearing", f"unreadable bearing sample: {type(exc).__name__}: "
+                    self.inputs.put(("refused", "bearing", f"unreadable bearing sample: {type(exc).__name__}: "
                                                          f"{str(exc)[:120]}"))
         except zenoh.ZError:
             pass
@@ -881,100 +772,18 @@ class Service:
         if problems:   # nobody would answer it: say so now, and do nothing
             self._refuse_query(name, query, problems)
             return
-        self._queue_request(name, query, payload)
-
-    def _queue_request(self, name: str, query: zenoh.Query, payload: bytes) -> None:
-        """Hand a request to the worker, to be answered by it or, after QUERY_TIMEOUT s, by
-        its expiry (:meth:`_expire_queries`), stamped with its arrival (monotonic s, on Zenoh's
-        thread, as a vehicle's frames are: MavlinkLink.arrived). On Zenoh's thread, which must
-        not wait. It goes into the requests' lane, taken by the worker in order with the inputs
-        queued before it; a stop or pause (:func:`is_urgent`) at the worker's next step, ahead
-        of them, and never refused for a full input queue (it only makes the service do less,
-        so the inputs that came before it are as well handled after). Any other request that
-        finds the worker's queue full, and any that finds the lane full, is refused at once
-        (nothing done, counted): ask again."""
-        urgent = is_urgent(name, payload)
-        with self._queries_lock:
-            qid = self._next_query
-            self._next_query += 1
-            self._queries[qid] = (time.monotonic(), name, query)
-        why = None
-        with self._requests_lock:
-            if len(self._requests) >= MAX_REQUESTS - (0 if urgent else URGENT_RESERVE):
-                why = f"{len(self._requests)} requests wait for the worker: ask again"
-            elif not urgent and self._queue.full():
-                why = f"the worker is behind on its input ({self._queue.qsize()} inputs queued): ask again"
-            else:
-                self._requests.append((self._queue.puts, urgent, name, query, payload, qid))
-                self._urgent += urgent
-        if why is not None:
-            if self._take_query(qid) is not None:
-                self._refuse_query(name, query, [why])
-            return
-        try:   # wake the worker (when its queue is full it is not waiting)
-            self._queue.put_nowait(_WAKE)
-        except queue.Full:
-            pass
+        self.requests.put(name, query, payload)
 
     def _take_requests(self, core: ServiceCore) -> None:
-        """Answer the requests that are due: each once every input put before it is handled,
-        and, while a stop or pause waits, every one up to it at once (in their order)."""
-        while self._requests:
-            with self._requests_lock:
-                if not self._requests:
-                    return
-                after, urgent, name, query, payload, qid = self._requests[0]
-                ahead = after > self._inputs_handled
-                if ahead and not self._urgent:
-                    return
-                self._requests.popleft()
-                self._urgent -= urgent
-            if ahead:
-                self.requests_ahead += 1
-            self._handle(core, ("query", name, query, payload, qid), time.monotonic())
-
-    def _take_query(self, qid: int) -> float | None:
-        """Take request ``qid`` to answer it: its arrival (monotonic s), None if it was answered
-        already, by its expiry."""
-        with self._queries_lock:
-            taken = self._queries.pop(qid, None)
-        return None if taken is None else taken[0]
+        """Answer the requests that are due (:meth:`Requests.due`)."""
+        for item in self.requests.due():
+            self._handle(core, item, time.monotonic())
 
     def _refuse_query(self, name: str, query: zenoh.Query, problems: list[str]) -> None:
         why = f"service/{name}: not answered, nothing done: {'; '.join(problems)}"
         query.reply_err(json.dumps({"ok": False, "error": why}).encode())
         query.drop()
-        self._enqueue_nowait(("refused", name, why))
-
-    def _expire_queries(self, now: float) -> None:
-        """Answer with an error each request that has waited QUERY_TIMEOUT s for the worker
-        (which then skips it: nothing is done)."""
-        with self._queries_lock:
-            late = [qid for qid, (t, _n, _q) in self._queries.items() if now - t > QUERY_TIMEOUT]
-            expired = [self._queries.pop(qid) for qid in late]
-        if late:   # out of the lane too, so that expired requests hold no place in it
-            gone = set(late)
-            with self._requests_lock:
-                kept = [r for r in self._requests if r[5] not in gone]
-                self._urgent -= sum(r[1] for r in self._requests if r[5] in gone)
-                self._requests = collections.deque(kept)
-        for queued, name, query in expired:
-            self._refuse_query(name, query, self.worker_problems()
-                               or [f"the worker has not taken it in {now - queued:.1f} s (behind on its input)"])
-
-    def _enqueue_nowait(self, item: tuple) -> None:
-        """Hand the worker a count (a refusal, bearings missed) without waiting (from Zenoh's
-        thread): with its queue full, beside it (:attr:`_counts`, taken at every loop); lost
-        only if that too is full (counted in ``dropped``)."""
-        try:
-            self._queue.put_nowait(item)
-            return
-        except queue.Full:
-            pass
-        if len(self._counts) < MAX_QUEUE:
-            self._counts.append(item)
-        else:
-            self.dropped += 1
+        self.inputs.put_nowait(("refused", name, why))
 
     # -- worker --------------------------------------------------------------------------
     def _work(self) -> None:
@@ -984,35 +793,35 @@ class Service:
             while not self._stop.is_set():
                 self.watchdog.beat()
                 try:
-                    item = self._queue.get(timeout=WORKER_TICK)
+                    item = self.inputs.queue.get(timeout=WORKER_TICK)
                 except queue.Empty:
                     item = None
-                    self._caught_up_now()
+                    self.inputs.caught_up_now()
                     # quiet for a tick: write the deferred plans now rather than with the next step
                     core.journal.flush_deferred()
                 self._take_requests(core)   # those due before this input, and a stop or pause
                 now = time.monotonic()
                 if item is not None:
                     self._handle(core, item, now)
-                    self._inputs_handled += 1
+                    self.inputs.handled += 1
                     # drain what is already there before the periodic work (DRAIN_BATCH)
                     for _ in range(self.drain_batch):
                         self._take_requests(core)
-                        if self._queue.empty():   # (one consumer: not empty, the get succeeds)
-                            self._caught_up_now()
+                        if self.inputs.queue.empty():   # (one consumer: not empty, the get succeeds)
+                            self.inputs.caught_up_now()
                             break
-                        self._handle(core, self._queue.get_nowait(), time.monotonic())
-                        self._inputs_handled += 1
+                        self._handle(core, self.inputs.queue.get_nowait(), time.monotonic())
+                        self.inputs.handled += 1
                     else:
-                        if not self._queue.empty():
-                            self._fell_behind()   # a whole batch and more queued: behind until it drains
+                        if not self.inputs.queue.empty():
+                            self.inputs.fell_behind()   # a whole batch and more queued: behind until it drains
                     self._take_requests(core)
-                while self._counts:
-                    self._handle(core, self._counts.popleft(), time.monotonic())
+                while self.inputs.counts:
+                    self._handle(core, self.inputs.counts.popleft(), time.monotonic())
                 self._take_commands(core, time.monotonic())
                 core.tick(time.monotonic())
                 # inputs first: the snapshot waits for a quiet moment (at most SNAPSHOT_AGE s)
-                if self._queue.empty() or time.monotonic() - self._refreshed > SNAPSHOT_AGE:
+                if self.inputs.queue.empty() or time.monotonic() - self._refreshed > SNAPSHOT_AGE:
                     self._refresh_snapshots()
             core.shutdown()   # stopping: leave no vehicle driving with nobody watching
             self._refresh_snapshots()
@@ -1030,31 +839,19 @@ class Service:
     def _drop_left(self) -> None:
         """The worker has ended: what its queue (and the room beside it) still holds is never
         handled: counted ``dropped``; a request among it is answered with an error."""
-        left = [("query", name, query, payload, None) for _a, _v, name, query, payload, _t in self._commands]
-        self._commands.clear()
-        left += list(self._counts)
-        self._counts.clear()
-        while True:
-            try:
-                left.append(self._queue.get_nowait())
-            except queue.Empty:
-                break
-        with self._requests_lock:
-            left += [("query", name, query, payload, qid) for _a, _u, name, query, payload, qid in self._requests]
-            self._requests.clear()
-            self._urgent = 0
+        left = self.order.drain() + self.inputs.drain() + self.requests.drain()
         for item in left:
-            if item is _WAKE:
+            if item is WAKE:
                 continue
             if item[0] == "query":
-                if item[4] is None or self._take_query(item[4]) is not None:   # (None: taken already, waiting)
+                if item[4] is None or self.requests.take(item[4]) is not None:   # (None: taken already, waiting)
                     why = f"service/{item[1]}: not answered, nothing done: the service is stopping"
                     try:
                         item[2].reply_err(json.dumps({"ok": False, "error": why}).encode())
                         item[2].drop()
                     except zenoh.ZError:   # its querier gone, or the session closing
                         pass
-            self.dropped += 1
+            self.inputs.dropped += 1
 
     def _handle(self, core: ServiceCore, item: tuple, now: float) -> None:
         kind = item[0]
@@ -1062,28 +859,28 @@ class Service:
             if kind == "bearing":
                 core.handle_bearing_payload(item[1], item[2], now, received=item[3], attachment=item[4])
             elif kind == "mavlink":
-                if self._commands:   # a request that arrived before this frame goes first
+                if self.order:   # a request that arrived before this frame goes first
                     self._take_commands(core, now, before=(item[1], item[4]))
                 try:
                     core.handle_mavlink(item[1], item[2], now, late=item[3], arrived=item[4])
                 finally:
-                    self._link_input_taken(item[1])
+                    self.order.taken(item[1])
             elif kind == "station":
-                if self._commands:
+                if self.order:
                     self._take_commands(core, now, before=(item[1], item[3]))
                 try:
                     core.handle_other_station(item[1], item[2])
                 finally:
-                    self._link_input_taken(item[1])
+                    self.order.taken(item[1])
             elif kind == "query":
-                arrived = self._take_query(item[4])
+                arrived = self.requests.take(item[4])
                 if arrived is not None:
                     self._request(core, item[1], item[2], item[3], arrived, now)
             elif kind == "refused":   # a request a callback refused at once: counted here
                 core.reject(item[1], item[2])
             elif kind == "missed":
                 core.bearings_missed(item[1], item[2], now)
-            # _WAKE: nothing (it woke the worker for a request)
+            # WAKE: nothing (it woke the worker for a request)
         except StorageError:
             raise   # fail-stop: nothing more is accepted or commanded, the heartbeat stops
         except RobustlocError as exc:
@@ -1106,58 +903,13 @@ class Service:
             self._take_commands(core, now, cut_short=True)
             self._answer(core, name, query, payload)
             return
-        self._commands.append((arrived, vehicles, name, query, payload, now))
+        self.order.wait(arrived, vehicles, name, query, payload, now)
         self._take_commands(core, now)
-
-    def _taken_before(self, vehicle: int, arrived: float) -> bool:
-        """Every frame of ``vehicle`` that arrived before ``arrived`` (monotonic s) has been
-        taken by the worker: none waits on its link's thread nor in the worker's queue."""
-        link = self.links.get(vehicle)
-        # the link first: a frame it hands on meanwhile is in _link_inputs by the time that is read
-        oldest = link.undelivered_since() if link is not None else None
-        inputs = self._link_inputs.get(vehicle)
-        if inputs:
-            oldest = inputs[0] if oldest is None else min(oldest, inputs[0])
-        return oldest is None or oldest > arrived
-
-    def _link_input_taken(self, vehicle: int) -> None:
-        """The oldest input of ``vehicle``'s link in the worker's queue has been taken."""
-        inputs = self._link_inputs.get(vehicle)
-        if inputs:
-            inputs.popleft()
 
     def _take_commands(self, core: ServiceCore, now: float, cut_short: bool = False,
                        before: tuple[int, float] | None = None) -> None:
-        """Take the waiting requests (oldest first) whose vehicles' frames from before them have
-        all been taken, or whose wait ran out (min(ORDER_WAIT, backlog_grace) s after its
-        arrival); ``before`` (vehicle, arrival of an input of its link about to be taken): only
-        those up to the last of the vehicle's that arrived before that input (it goes after
-        them); ``cut_short``: all of them now (a pause or stop came). Each is answered with
-        ``waited``: how long, for which vehicles, and whether every frame of theirs from
-        before it was taken first."""
-        if not self._commands:
-            return
-        bound = min(ORDER_WAIT, self.config.backlog_grace)
-        while self._commands:
-            arrived, vehicles, name, query, payload, taken = self._commands[0]
-            late = [v for v in vehicles if not self._taken_before(v, arrived)]
-            # an input that came after it (or after one behind it) is about to be taken: it goes
-            # first (the vehicle's frames before it are all taken: this one is the oldest left)
-            overtaken = before is not None and any(before[0] in c[1] and c[0] < before[1] for c in self._commands)
-            if not overtaken and (before is not None or (late and not cut_short and now - arrived <= bound)):
-                return
-            self._commands.popleft()
-            waited = None
-            if now > taken or late:   # it waited (not answered as the worker took it)
-                waited = {"s": round(now - arrived, 3), "vehicles": list(vehicles), "complete": not late}
-                core.counters["mission.command_waited"] += 1
-            if late:
-                core.counters["mission.command_order_cut"] += 1
-                why = ("a pause or stop came" if cut_short else
-                       f"a frame of vehicle {before[0]} from after it came" if overtaken else f"waited {bound:g} s")
-                log.warning("service/%s %s taken %.2f s after it arrived with frames of vehicles %s that arrived "
-                            "before it not taken yet (%s): a change among them is taken after it", name,
-                            payload[:80].decode("utf-8", "replace"), now - arrived, late, why)
+        """Answer the starts and resumes whose wait is over (:meth:`CommandOrder.due`)."""
+        for name, query, payload, waited in self.order.due(core.counters, now, cut_short, before):
             self._answer(core, name, query, payload, waited=waited)
 
     def _answer(self, core: ServiceCore, name: str, query: zenoh.Query, payload: bytes,
@@ -1189,8 +941,8 @@ class Service:
             out["queue.dropped"] = self.dropped
         if self.pushed_back:
             out["queue.pushed_back"] = self.pushed_back
-        if self.requests_ahead:
-            out["queue.requests_ahead"] = self.requests_ahead
+        if self.requests.ahead:
+            out["queue.requests_ahead"] = self.requests.ahead
         if self.withheld:
             out["command.withheld_other_service"] = self.withheld
         return out
@@ -1202,8 +954,8 @@ class Service:
         state = core.state()
         state["dropped"] = self.dropped
         state["pushed_back"] = self.pushed_back
-        state["behind"] = self._behind_since is not None
-        state["commands_waiting"] = len(self._commands)   # starts and resumes waiting for frames before them
+        state["behind"] = self.inputs.behind
+        state["commands_waiting"] = len(self.order)   # starts and resumes waiting for frames before them
         # each link's counters, and how many of its samples wait to be decoded (and the most that did)
         state["links"] = {v: {**link.stats, **link.backlog} for v, link in self.links.items()}
         health = core.health(worker_alive=True)
@@ -1214,7 +966,7 @@ class Service:
     # -- heartbeat -----------------------------------------------------------------------
     def _heartbeat(self) -> None:
         while True:
-            self._expire_queries(time.monotonic())
+            self.requests.expire(time.monotonic())
             # silent while the worker is unhealthy, so the vehicle's GCS failsafe acts
             if self.worker_alive():
                 for link in list(self.links.values()):

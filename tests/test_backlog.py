@@ -276,7 +276,7 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
             # the flood ends: the heartbeats that queued behind it before the verdict do not
             # bring the link back (the vehicle is still silent), one after it does
             sensor.stdin.close()
-            assert wait_until(lambda: svc.behind_until() != math.inf and svc._queue.empty(), 120), "never caught up"
+            assert wait_until(lambda: svc.behind_until() != math.inf and svc.inputs.queue.empty(), 120), "never caught up"
             assert vs.link == "lost" and c["vehicle.heartbeat_back"] == 0, (vs.link, c["vehicle.heartbeat_back"],
                                                                             c["vehicle.heartbeat_before_lost"])
             assert c["vehicle.heartbeat_lost"] == 1
@@ -384,7 +384,7 @@ def test_state_ages_the_heartbeat_from_its_arrival_not_from_when_a_stuck_worker_
                 os.kill(pid, signal.SIGCONT)
             resumed = time.monotonic()
             arrived = svc._heard[1]
-            assert wait_until(lambda: svc._refreshed > resumed and svc._queue.empty() and vs.hb_wall >= resumed, 30)
+            assert wait_until(lambda: svc._refreshed > resumed and svc.inputs.queue.empty() and vs.hb_wall >= resumed, 30)
             state = query_json(pair.b, keys.service_queryable("robustloc", "state"))
             took = vs.hb_wall
     finally:
@@ -433,7 +433,7 @@ def test_an_operators_manual_in_the_steady_heartbeat_taken_after_a_worker_stall_
             pid = svc.journal.writer_pid
             for _attempt in range(5):   # the stall must start within a second of the GUIDED heartbeat
                 settled = heartbeat(15, True)
-                if not wait_until(lambda: vs.hb_wall >= settled and svc._queue.empty(), 10):
+                if not wait_until(lambda: vs.hb_wall >= settled and svc.inputs.queue.empty(), 10):
                     continue   # not taken, or other input still queued (a loaded machine): again
                 os.kill(pid, signal.SIGSTOP)
                 try:
@@ -441,10 +441,10 @@ def test_an_operators_manual_in_the_steady_heartbeat_taken_after_a_worker_stall_
                     if not wait_until(lambda: vs.hb_wall >= guided, 2):
                         continue   # the worker was writing (the journal): it stuck before taking it
                     # a config change is journaled before it applies: the worker takes it, then waits on the writer
-                    asked = svc._next_query
+                    asked = svc.requests.next_id
                     pair.b.get(keys.service_queryable("robustloc", "config"), payload=b'{"candidates": 90}',
                                timeout=1.0)
-                    assert wait_until(lambda: svc._next_query > asked and not svc._queries
+                    assert wait_until(lambda: svc.requests.next_id > asked and not svc.requests.queries
                                       and svc.watchdog.age() > 0.3, 10), "the worker did not stick"
                     if time.monotonic() - guided > 1.2:
                         continue   # a loaded machine took too long: the next heartbeat would follow a silence
@@ -455,7 +455,7 @@ def test_an_operators_manual_in_the_steady_heartbeat_taken_after_a_worker_stall_
                     break
                 finally:
                     os.kill(pid, signal.SIGCONT)
-                    assert wait_until(lambda: svc._queue.empty() and svc.watchdog.age() < 0.3, 20)
+                    assert wait_until(lambda: svc.inputs.queue.empty() and svc.watchdog.age() < 0.3, 20)
             else:
                 pytest.fail("the worker never stuck within a second of a heartbeat")
             assert wait_until(lambda: vs.control == "paused-by-operator", 10), (vs.control, vs.boot_like)

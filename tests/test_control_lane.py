@@ -20,7 +20,7 @@ from conftest import open_zenoh_pair, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.cli import main
-from robustloc.service import daemon
+from robustloc.service import daemon, worker
 from robustloc.service.api import is_urgent
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
@@ -42,7 +42,7 @@ def instrument(svc: Service, pair, slow: threading.Event, taken: list, answered:
         return handle(*args, **kwargs)
 
     def noted(name, payload):
-        answered.append((json.loads(payload) if payload else None, svc._inputs_handled))
+        answered.append((json.loads(payload) if payload else None, svc.inputs.handled))
         return request(name, payload)
 
     svc.core.handle_mavlink, svc.core.request = slowed, noted   # the worker looks them up for each input
@@ -83,13 +83,13 @@ def test_a_stop_is_taken_at_once_during_a_flood_of_frames_that_holds_the_worker_
             write = [r for r in pair.b.get(keys.service_queryable(config.prefix, "config"),
                                            payload=json.dumps({"candidates": 90}).encode(), timeout=5.0)]
             arrived: list = []   # each request with the inputs ever put when it arrived (the worker goes on meanwhile)
-            queue_request = svc._queue_request
+            queue_request = svc.requests.put
 
             def noted_arrival(name, query, payload):
-                arrived.append((json.loads(payload) if payload else None, svc._queue.puts))
+                arrived.append((json.loads(payload) if payload else None, svc.inputs.queue.puts))
                 return queue_request(name, query, payload)
 
-            svc._queue_request = noted_arrival
+            svc.requests.put = noted_arrival
             start = time.monotonic()
             code = main(["client", "--zenoh-connect", pair.endpoint, "--timeout", "5", "mission", "stop"])
             took = time.monotonic() - start
@@ -144,7 +144,7 @@ def test_requests_keep_their_order_with_the_inputs_and_a_stop_takes_those_before
                 for i in range(first, first + 20):
                     vehicle.send(vehicle.mav.local_position_ned_encode(i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
                 assert wait_until(lambda: svc.links[1].stats["received"] == first + 20, 10), svc.links[1].stats
-                return svc._queue.puts
+                return svc.inputs.queue.puts
 
             puts = burst(0)
             status = pair.b.get(mission_key, payload=json.dumps({"command": "status"}).encode(), timeout=10.0)
@@ -208,11 +208,11 @@ def test_the_requests_lane_is_bounded_with_places_kept_for_a_stop(tmp_path):
             assert vehicle.wait_for_peer(10.0)
             vehicle.send(vehicle.mav.local_position_ned_encode(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
             assert held.wait(10)
-            common = daemon.MAX_REQUESTS - daemon.URGENT_RESERVE
+            common = worker.MAX_REQUESTS - worker.URGENT_RESERVE
             payloads = [b'{"command": "status"}'] * (common + 1) + \
-                [b'{"command": "stop"}'] * (daemon.URGENT_RESERVE + 1)
+                [b'{"command": "stop"}'] * (worker.URGENT_RESERVE + 1)
             for i, payload in enumerate(payloads):
-                svc._queue_request("mission", _Query(replies, i), payload)
+                svc.requests.put("mission", _Query(replies, i), payload)
             refused_at_once = list(replies)
             go.set()
             assert wait_until(lambda: len(replies) == len(payloads), 10), len(replies)

@@ -27,7 +27,7 @@ from test_link_backlog import SlowConsumer, held_link_service
 
 from robustloc.bridges import keys
 from robustloc.bridges.mavlink_link import MavlinkLink
-from robustloc.service import daemon
+from robustloc.service import worker
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 
@@ -213,7 +213,7 @@ def test_a_stop_is_taken_at_once_with_the_resume_waiting_before_it(rig):
 def test_a_resume_waits_at_most_backlog_grace_for_the_frames_before_it(rig):
     svc, consumer, autopilot, pair = rig
     vs, link = svc.core.vehicles[1], svc.links[1]
-    assert daemon.ORDER_WAIT > svc.config.backlog_grace
+    assert worker.ORDER_WAIT > svc.config.backlog_grace
     with autopilot.quiet():
         _held(svc, consumer, autopilot)
         sent = time.monotonic()

@@ -244,7 +244,7 @@ def test_service_worker_stops_on_a_journal_failure(tmp_path):
         config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), max_steps=0)
         with Service(config, session=pair.a) as svc:
             svc.journal._query("PRAGMA query_only=1")
-            svc._queue_request("mission", _NoReply(), b'{"command": "start"}')
+            svc.requests.put("mission", _NoReply(), b'{"command": "start"}')
             assert wait_until(lambda: svc.error is not None, 5)
             assert isinstance(svc.error, JournalError)
             assert svc.watchdog.age() > WATCHDOG     # the heartbeat thread goes quiet

@@ -22,7 +22,8 @@ from robustloc.cli import main
 from robustloc.client import query
 from robustloc.errors import ConfigError, SecurityError
 from robustloc.service.config import ServiceConfig
-from robustloc.service.daemon import QUERY_TIMEOUT, WATCHDOG, Service
+from robustloc.service.daemon import WATCHDOG, Service
+from robustloc.service.worker import QUERY_TIMEOUT
 from robustloc.sim.scenarios import load_scenario
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 

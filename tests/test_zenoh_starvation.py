@@ -218,7 +218,7 @@ def test_what_the_worker_leaves_queued_as_the_service_stops_is_counted_dropped(t
         assert wait_until(lambda: link.stats["received"] == 100, 10), link.stats
         svc.stop()
         late = vehicle.mav.local_position_ned_encode(100, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        svc._enqueue(("mavlink", 1, late, False, 0.0))   # handed on after the worker stopped
+        svc.inputs.put(("mavlink", 1, late, False, 0.0))   # handed on after the worker stopped
         svc._on_mavlink(1, late)   # delivered by a link's thread still running after the teardown
         vehicle.close()
     finally:
