@@ -28,6 +28,11 @@ cache (a late AdvancedSubscriber gets the latest at once) and queryables (a plai
 returns the latest; a get with a payload is refused: they are reads). A liveliness
 token ``<prefix>/liveliness/service`` announces the service.
 
+``Service`` wires the sessions and threads to parts that each hold the state only they
+use: the worker's (service/worker.py: ``Inputs``, ``Requests``, ``CommandOrder``,
+``Watchdog``), what reads are answered from (service/snapshots.py) and what health watches
+besides (service/watches.py: ``OtherServices``, ``LinkTrouble``).
+
 ``Service`` is a context manager; ``stop()`` (also on SIGTERM / Ctrl-C in ``serve``)
 finishes the current update, flushes the journal and closes the session.
 """
@@ -36,7 +41,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import queue
 import sys
@@ -53,7 +57,7 @@ from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import CLOSE_TIMEOUT, TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
-from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, TransportError
+from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError
 from robustloc.service.api import health_now, read_only_refusal
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
@@ -68,6 +72,8 @@ from robustloc.service.journal import (
 )
 from robustloc.service.recovery import ProgressHook
 from robustloc.service.vehicles import Link
+from robustloc.service.snapshots import LatestSamples, Snapshots
+from robustloc.service.watches import LinkTrouble, OtherServices
 from robustloc.service.worker import WAKE, WATCHDOG, CommandOrder, Inputs, Requests, Watchdog
 
 log = logging.getLogger(__name__)
@@ -83,25 +89,17 @@ MAX_QUEUE_BYTES = 32 << 20
 #: inputs the worker takes off the queue before the periodic work, so a backlog goes into
 #: one estimator update (whose cost is mostly per update, not per bearing)
 DRAIN_BATCH = 4096
-#: s a vehicle's MAVLink signing trouble is named (health, the waiting line) after its frames last showed it
-SIGNING_WINDOW = 10.0
-#: acked commands (mode, arm, requests) unanswered before a vehicle that signs is said to drop them
-SIGNING_UNANSWERED = 2
 #: bearings Zenoh's channel holds for the pump thread (see Service._pump_bearings)
 BEARING_CHANNEL = 4096
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 #: the selector parameters each queryable (by the last part of its key) reads; any other
 #: (Zenoh's own, ``_``-prefixed, aside) is refused, not ignored
 SELECTOR_PARAMETERS = {"plan": frozenset({"vehicle"})}
-#: s a liveliness get waits for another service's token on the prefix before the start goes on
-RIVAL_PROBE = 3.0
 #: bytes of frames a vehicle's link may hold undecoded (MavlinkLink ``inbox_bytes``, counted as
 #: INBOX_OVERHEAD + each frame's): about 45 000 of a SITL's telemetry frames, 12 minutes of its
 #: 65 frames/s behind a stalled worker; past it the vehicle's telemetry is refused at the door
 #: (counted), its heartbeats, acks and status texts and other stations' frames kept an eighth more
 INBOX_BYTES = 8 << 20
-#: s health stays degraded after a link last refused a frame at its inbox's bound
-INBOX_WINDOW = 60.0
 SWITCH_INTERVAL = 2e-4   # s: the GIL switch interval while a service runs (Python's default: 5 ms)
 #: what the service publishes; each key also answers a get with its latest sample(s)
 PUBLISHED = ("estimate", "plan", "diagnostics")
@@ -125,7 +123,7 @@ class _ZenohOutputs:
 
     def publish(self, topic: str, payload: bytes) -> None:
         self.svc.publishers[topic].put(payload)
-        self.svc.remember(topic, payload)
+        self.svc.latest.remember(topic, payload)
         for listener in self.svc.listeners:
             try:
                 listener(topic, payload)
@@ -186,13 +184,10 @@ class Service:
         self._query_keys: list[zenoh.KeyExpr] = []
         self._token = None
         self._instance_token = None
-        self._liveliness_sub = None
-        #: vehicle -> (its link's signing refusals and signed frames, monotonic s they last grew)
-        self._signing_seen: dict[int, tuple[tuple[int, int, int], float]] = {}
-        self._signing_lock = threading.Lock()
-        #: Zenoh ids of the other services whose liveliness token is on this prefix (none: commanding)
-        self._others: set[str] = set()
-        self._others_lock = threading.Lock()
+        #: what the links' counters say keeps a vehicle apart (signing, a full inbox)
+        self.link_trouble = LinkTrouble(bool(config.signing_key))
+        #: the other services on this prefix (none: commanding)
+        self.others = OtherServices(config.prefix)
         self.withheld = 0   # commands not sent because another service was on the prefix
         self._stop = threading.Event()
         self._stopped = threading.Event()
@@ -204,18 +199,16 @@ class Service:
         self.requests = Requests(self.inputs, self._refuse_query, self.worker_problems)
         #: starts and resumes waiting (on the worker) for the frames of their vehicles from before them
         self.order = CommandOrder(config.vehicles, self._undelivered_since, config.backlog_grace)
-        self._snapshot_lock = threading.Lock()
-        self._state: dict[str, Any] = {}
-        self._health: dict[str, Any] = {}
+        #: the state and health snapshots reads are answered from (refreshed by the worker)
+        self.snapshots = Snapshots()
         self.core: ServiceCore | None = None
         self._threads: list[threading.Thread] = []
         self.error: BaseException | None = None
         self._switch_interval: float | None = None
-        self._refreshed = -math.inf
         #: where the session listens and connects, for an operator (see zenoh_session.describe)
         self.zenoh_where = "a session opened by the caller"
-        # topic -> {vehicle (plans) or 0: latest payload}, newest last; replaced, never mutated
-        self._latest: dict[str, dict[int, bytes]] = {}
+        #: the latest sample of each published topic, for a plain get of its key
+        self.latest = LatestSamples()
         #: vehicle -> monotonic s its autopilot's heartbeat last arrived (written by the link's callback)
         self._heard: dict[int, float] = {}
         self.drain_batch = DRAIN_BATCH
@@ -234,7 +227,7 @@ class Service:
         return self.inputs.pushed_back
 
     def behind_until(self) -> float:
-        """math.inf while the service is behind on its input, else when it last caught up (:meth:`Inputs.behind_until`)."""
+        """inf while the service is behind on its input, else when it last caught up (:meth:`Inputs.behind_until`)."""
         return self.inputs.behind_until()
 
     def _undelivered_since(self, vehicle: int) -> float | None:
@@ -250,7 +243,7 @@ class Service:
                 settings = zenoh_settings(self.config)
                 self.session = open_session(settings)
                 self.zenoh_where = describe(settings)
-            self._refuse_other_service()   # before anything is written
+            self.others.refuse(self.session)   # before anything is written
             if self.tlog_dir is not None:
                 make_dir(self.tlog_dir, "tlog directory")
             self.journal = Journal(self.config.journal, exclusive=True)
@@ -343,13 +336,14 @@ class Service:
         for t in self._pumps:   # their channels ended with the subscribers
             t.join(5)
         self._pumps = []
-        for handle in (self._token, self._instance_token, self._liveliness_sub):
+        for handle in (self._token, self._instance_token):
             if handle is not None:
                 try:
                     handle.undeclare()
                 except zenoh.ZError:
                     pass
-        self._token = self._instance_token = self._liveliness_sub = None
+        self._token = self._instance_token = None
+        self.others.close()
         for link in self.links.values():
             link.close()
         self.links = {}
@@ -385,16 +379,14 @@ class Service:
 
     def snapshot(self) -> dict[str, Any]:
         """The latest ``service/state`` snapshot (a copy; refreshed by the worker, no GTSAM)."""
-        with self._snapshot_lock:
-            return dict(self._state)
+        return self.snapshots.state()
 
     def health(self) -> dict[str, Any]:
         """The ``service/health`` reply, as a get would have it, computed now: the worker's
         last snapshot, with whatever stops the service from working now (the worker not
         alive, the journal writer stalled, another service on the prefix) leading its
         reasons, and the ages as of now."""
-        with self._snapshot_lock:
-            health = dict(self._health)
+        health = self.snapshots.health()
         core = self.core
         if core is None:
             return health
@@ -423,57 +415,16 @@ class Service:
         return out
 
     def inbox_problems(self) -> list[str]:
-        """The vehicles whose link refused frames at its inbox's bound (INBOX_BYTES undecoded)
-        within INBOX_WINDOW s: their telemetry is being lost at the door."""
-        now = time.monotonic()
-        return [f"vehicle {v}: {link.stats['inbox_full']} of its frames refused at the door, its link's inbox "
-                f"full ({link.inbox_bytes >> 20} MiB undecoded), the last {now - at:.0f} s ago"
-                for v, link in list(self.links.items())
-                if (at := link.inbox_full_at) is not None and now - at <= INBOX_WINDOW]
+        """The vehicles whose link's inbox refused frames lately (:meth:`LinkTrouble.inbox`)."""
+        return self.link_trouble.inbox(self.links)
 
     def signing_problems(self) -> dict[int, str]:
-        """Vehicles MAVLink 2 signing keeps apart from the service, and why, while their frames
-        show it (within SIGNING_WINDOW s): frames refused for a signature that does not verify
-        (another key) or for none (the vehicle does not sign) while the vehicle is not heard;
-        or, the service without ``signing_key``, frames the vehicle signs while none of the
-        last commands it acks (mode, arm, requests) the service sent it has been answered (the
-        vehicle's own count, ``commands_unanswered``: another vehicle's answers are not its
-        own): an autopilot that signs drops unsigned commands, so the vehicle is heard and
-        never moves."""
-        now = time.monotonic()
-        out: dict[int, str] = {}
-        state = self.snapshot()
-        vehicles = state.get("vehicles", {})
-        for v, link in list(self.links.items()):
-            stats = link.stats
-            signed = 0 if self.config.signing_key else link.mav.signing.sig_count
-            counts = (stats.get("bad_signature", 0), stats.get("unsigned_rejected", 0), signed)
-            with self._signing_lock:
-                was, grew = self._signing_seen.get(v, ((0, 0, 0), -math.inf))
-                grown = tuple(n > w for n, w in zip(counts, was))
-                if any(grown):
-                    grew = now
-                self._signing_seen[v] = (counts, grew)
-            if now - grew > SIGNING_WINDOW:
-                continue
-            unheard = vehicles.get(v, {}).get("link") in (Link.WAITING, Link.LOST)
-            if counts[0] and unheard:
-                out[v] = (f"vehicle {v}: {counts[0]} of its frames refused by MAVLink signing (signed with "
-                          "another key, or replayed): is signing_key the vehicle's key?")
-            elif counts[1] and unheard:
-                out[v] = (f"vehicle {v}: {counts[1]} of its frames refused as unsigned: the vehicle does not sign "
-                          "(set up signing on it with the service's key, or run the service without signing_key)")
-            elif counts[2] and vehicles.get(v, {}).get("commands_unanswered", 0) >= SIGNING_UNANSWERED:
-                asked = vehicles[v]["commands_unanswered"]
-                out[v] = (f"vehicle {v}: it signs its frames (MAVLink 2 signing), the service has no signing_key "
-                          f"and none of its last {asked} commands was acknowledged: an autopilot that signs drops "
-                          "unsigned commands; give the service the vehicle's key (signing_key)")
-        return out
+        """Vehicles MAVLink 2 signing keeps apart from the service, and why (:meth:`LinkTrouble.signing`)."""
+        return self.link_trouble.signing(self.links, self.snapshot().get("vehicles", {}))
 
     def other_services(self) -> list[str]:
         """Zenoh ids of the other services whose liveliness token is on this prefix."""
-        with self._others_lock:
-            return sorted(self._others)
+        return self.others.zids()
 
     def _start_files(self) -> list[Path]:
         """What start() may create: the journal, its SQLite sidecars and lock, the tlog files,
@@ -488,42 +439,9 @@ class Service:
         made = sorted({q for f in folders for q in (f, *f.parents)}, key=lambda q: len(q.parts), reverse=True)
         return files + made
 
-    def _refuse_other_service(self) -> None:
-        """ConfigError if another service's liveliness token is on this prefix: one service
-        per prefix (two would drive the same vehicles, both as system ``system_id``)."""
-        key = keys.liveliness_service(self.config.prefix)
-        try:
-            replies = list(self.session.liveliness().get(f"{key}/**", timeout=RIVAL_PROBE))
-        except zenoh.ZError as exc:
-            raise TransportError(f"cannot ask Zenoh for the services on {key}: {exc}") from exc
-        found = sorted({str(r.ok.key_expr) for r in replies if r.ok is not None})
-        if found:
-            token = next((k for k in found if k != key), found[0])
-            raise ConfigError(f"another robustloc service runs on prefix {self.config.prefix} (liveliness token "
-                              f"{token}): one service per prefix; stop it, or use another --prefix")
-
     def _watch_other_services(self) -> None:
-        """Follow the other services' tokens on this prefix (one that appears while this one
-        runs: a start race, or a peer link that joins two networks)."""
-        own = str(self.session.zid())
-        base = keys.liveliness_service(self.config.prefix)
-
-        def on_token(sample: zenoh.Sample) -> None:
-            zid = str(sample.key_expr)[len(base) + 1:]
-            if zid == own or not zid:
-                return
-            with self._others_lock:
-                before = set(self._others)
-                (self._others.add if sample.kind == zenoh.SampleKind.PUT else self._others.discard)(zid)
-                changed = self._others != before
-            if changed:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    log.warning("another service on prefix %s (zenoh id %s): no command is sent until it goes",
-                                self.config.prefix, zid)
-                else:
-                    log.warning("the other service on prefix %s (zenoh id %s) has gone", self.config.prefix, zid)
-
-        self._liveliness_sub = self.session.liveliness().declare_subscriber(f"{base}/*", on_token, history=True)
+        """Follow the other services' tokens on this prefix (:meth:`OtherServices.watch`)."""
+        self.others.watch(self.session)
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the mission is completed or stopped (True) or ``timeout`` s pass."""
@@ -648,13 +566,6 @@ class Service:
         query.drop()
         return True
 
-    def remember(self, topic: str, payload: bytes) -> None:
-        """Keep ``payload`` as the latest of ``topic`` (per vehicle for plans)."""
-        slot = json.loads(payload)["vehicle"] if topic == "plan" else 0
-        latest = {k: v for k, v in self._latest.get(topic, {}).items() if k != slot}
-        latest[slot] = payload
-        self._latest[topic] = latest
-
     def _on_latest(self, topic: str, key: str, query: zenoh.Query) -> None:
         """The latest sample of ``topic``, under its own key: for plans one reply per
         vehicle, newest last (``?vehicle=N`` for one, N spelled as in the vehicle's keys; any
@@ -666,7 +577,7 @@ class Service:
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
             self.inputs.put_nowait(("refused", topic, why))   # counted by the worker, which owns the counters
             return
-        latest = self._latest.get(topic, {})
+        latest = self.latest.of(topic)
         want = None
         if topic == "plan":
             try:
@@ -764,8 +675,7 @@ class Service:
             if name == "health":
                 body = self.health()
             else:
-                with self._snapshot_lock:
-                    body = {"state": self._state, "config": self._state.get("config", {})}[name]
+                body = self.snapshots.read(name)
             query.reply(keys.service_queryable(self.config.prefix, name), json.dumps(body).encode())
             return
         problems = self.worker_problems()
@@ -821,7 +731,7 @@ class Service:
                 self._take_commands(core, time.monotonic())
                 core.tick(time.monotonic())
                 # inputs first: the snapshot waits for a quiet moment (at most SNAPSHOT_AGE s)
-                if self.inputs.queue.empty() or time.monotonic() - self._refreshed > SNAPSHOT_AGE:
+                if self.inputs.queue.empty() or time.monotonic() - self.snapshots.refreshed > SNAPSHOT_AGE:
                     self._refresh_snapshots()
             core.shutdown()   # stopping: leave no vehicle driving with nobody watching
             self._refresh_snapshots()
@@ -959,9 +869,7 @@ class Service:
         # each link's counters, and how many of its samples wait to be decoded (and the most that did)
         state["links"] = {v: {**link.stats, **link.backlog} for v, link in self.links.items()}
         health = core.health(worker_alive=True)
-        with self._snapshot_lock:
-            self._state, self._health = state, health
-        self._refreshed = time.monotonic()
+        self.snapshots.take(state, health)
 
     # -- heartbeat -----------------------------------------------------------------------
     def _heartbeat(self) -> None:

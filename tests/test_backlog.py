@@ -384,7 +384,7 @@ def test_state_ages_the_heartbeat_from_its_arrival_not_from_when_a_stuck_worker_
                 os.kill(pid, signal.SIGCONT)
             resumed = time.monotonic()
             arrived = svc._heard[1]
-            assert wait_until(lambda: svc._refreshed > resumed and svc.inputs.queue.empty() and vs.hb_wall >= resumed, 30)
+            assert wait_until(lambda: svc.snapshots.refreshed > resumed and svc.inputs.queue.empty() and vs.hb_wall >= resumed, 30)
             state = query_json(pair.b, keys.service_queryable("robustloc", "state"))
             took = vs.hb_wall
     finally:

@@ -263,7 +263,8 @@ def test_a_fleets_signing_vehicle_is_named_beside_one_that_answers(tmp_path):
     vehicle 1's answers are not vehicle 2's."""
     from test_service import Mission
     from robustloc.bridges.signing import SigningConfig, generate_key_file
-    from robustloc.service.daemon import SIGNING_UNANSWERED, Service
+    from robustloc.service.daemon import Service
+    from robustloc.service.watches import SIGNING_UNANSWERED
     from robustloc.sim.sitl import SitlConfig, SitlVehicle
 
     key = generate_key_file(str(tmp_path / "rover2.key"))
