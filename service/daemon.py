@@ -30,8 +30,9 @@ token ``<prefix>/liveliness/service`` announces the service.
 
 ``Service`` wires the sessions and threads to parts that each hold the state only they
 use: the worker's (service/worker.py: ``Inputs``, ``Requests``, ``CommandOrder``,
-``Watchdog``), what reads are answered from (service/snapshots.py) and what health watches
-besides (service/watches.py: ``OtherServices``, ``LinkTrouble``).
+``Watchdog``), what reads are answered from (service/snapshots.py), the queryables' refusals
+before their handlers (service/queryables.py) and what health watches besides
+(service/watches.py: ``OtherServices``, ``LinkTrouble``).
 
 ``Service`` is a context manager; ``stop()`` (also on SIGTERM / Ctrl-C in ``serve``)
 finishes the current update, flushes the journal and closes the session.
@@ -58,7 +59,7 @@ from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import CLOSE_TIMEOUT, TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
 from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError
-from robustloc.service.api import health_now, read_only_refusal
+from robustloc.service.api import health_now
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.heap import pin_mmap_threshold
@@ -72,6 +73,7 @@ from robustloc.service.journal import (
 )
 from robustloc.service.recovery import ProgressHook
 from robustloc.service.vehicles import Link
+from robustloc.service.queryables import Queryables
 from robustloc.service.snapshots import LatestSamples, Snapshots
 from robustloc.service.watches import LinkTrouble, OtherServices
 from robustloc.service.worker import WAKE, WATCHDOG, CommandOrder, Inputs, Requests, Watchdog
@@ -92,9 +94,6 @@ DRAIN_BATCH = 4096
 #: bearings Zenoh's channel holds for the pump thread (see Service._pump_bearings)
 BEARING_CHANNEL = 4096
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
-#: the selector parameters each queryable (by the last part of its key) reads; any other
-#: (Zenoh's own, ``_``-prefixed, aside) is refused, not ignored
-SELECTOR_PARAMETERS = {"plan": frozenset({"vehicle"})}
 #: bytes of frames a vehicle's link may hold undecoded (MavlinkLink ``inbox_bytes``, counted as
 #: INBOX_OVERHEAD + each frame's): about 45 000 of a SITL's telemetry frames, 12 minutes of its
 #: 65 frames/s behind a stalled worker; past it the vehicle's telemetry is refused at the door
@@ -179,9 +178,6 @@ class Service:
         self.publishers: dict[str, Any] = {}
         self._subs: list[Any] = []
         self._pumps: list[threading.Thread] = []
-        self._queryables: list[Any] = []
-        #: every key the service answers gets on, in declaration order (see _refused_wildcard_write)
-        self._query_keys: list[zenoh.KeyExpr] = []
         self._token = None
         self._instance_token = None
         #: what the links' counters say keeps a vehicle apart (signing, a full inbox)
@@ -195,6 +191,8 @@ class Service:
         self.watchdog = Watchdog()
         #: what waits for the worker: its input queue, the counts beside it, push-back and being behind
         self.inputs = Inputs(MAX_QUEUE, MAX_QUEUE_BYTES, lambda: self._stop.is_set() or self.watchdog.ended)
+        #: the queryables, a get they may not answer refused before their handler
+        self.queryables = Queryables(config.prefix, self.inputs.put_nowait)
         #: the requests for the worker, in their lane (answered by it, or by their expiry)
         self.requests = Requests(self.inputs, self._refuse_query, self.worker_problems)
         #: starts and resumes waiting (on the worker) for the frames of their vehicles from before them
@@ -208,7 +206,7 @@ class Service:
         #: where the session listens and connects, for an operator (see zenoh_session.describe)
         self.zenoh_where = "a session opened by the caller"
         #: the latest sample of each published topic, for a plain get of its key
-        self.latest = LatestSamples()
+        self.latest = LatestSamples(config.vehicles, self.inputs.put_nowait)
         #: vehicle -> monotonic s its autopilot's heartbeat last arrived (written by the link's callback)
         self._heard: dict[int, float] = {}
         self.drain_batch = DRAIN_BATCH
@@ -290,7 +288,8 @@ class Service:
             # answered in between had no vehicles, mission or config (an empty object)
             self._refresh_snapshots()
             for name in keys.SERVICE_QUERYABLES:
-                self._declare_queryable(keys.service_queryable(p, name), lambda q, name=name: self._on_query(name, q))
+                self.queryables.declare(self.session, keys.service_queryable(p, name),
+                                        lambda q, name=name: self._on_query(name, q))
             self._watch_other_services()
             self._token = self.session.liveliness().declare_token(keys.liveliness_service(p))
             self._instance_token = self.session.liveliness().declare_token(
@@ -327,12 +326,13 @@ class Service:
             self._switch_interval = None
 
     def _teardown(self) -> None:
-        for q in self._queryables + self._subs:
+        self.queryables.close()
+        for q in self._subs:
             try:
                 q.undeclare()
             except zenoh.ZError:
                 pass
-        self._queryables, self._subs, self._query_keys = [], [], []
+        self._subs = []
         for t in self._pumps:   # their channels ended with the subscribers
             t.join(5)
         self._pumps = []
@@ -516,97 +516,7 @@ class Service:
         self.publishers[topic] = zenoh.ext.declare_advanced_publisher(
             self.session, key, cache=zenoh.ext.CacheConfig(depth), publisher_detection=True,
             sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None))
-        self._declare_queryable(key, lambda q, topic=topic, key=key: self._on_latest(topic, key, q))
-
-    def _declare_queryable(self, key: str, handler: Any) -> None:
-        """A queryable on ``key`` whose ``handler(query)`` sees only the gets it may answer:
-        a write under a wildcard is refused first (:meth:`_refused_wildcard_write`)."""
-        self._query_keys.append(zenoh.KeyExpr(key))
-        reads = SELECTOR_PARAMETERS.get(key.rsplit("/", 1)[-1], frozenset())
-        self._queryables.append(self.session.declare_queryable(
-            key, lambda q: None if self._refused_wildcard_write(key, q) or self._refused_parameters(key, reads, q)
-            else handler(q)))
-
-    def _refused_parameters(self, key: str, reads: frozenset, query: zenoh.Query) -> bool:
-        """True if ``query``'s selector has a parameter this queryable does not read (Zenoh's
-        own, ``_``-prefixed, aside): it is refused with an error reply, counted
-        ``rejected.get``, and nothing is done; answering it as a plain read would let
-        ``service/mission?command=stop`` look like a stop that was not made."""
-        unread = sorted({name for name, _ in query.parameters if not name.startswith("_")} - reads)
-        if not unread:
-            return False
-        takes = f"it reads only {', '.join(sorted(reads))}" if reads else "it reads none"
-        why = str(InputError(f"{key}: selector parameter{'s' if len(unread) > 1 else ''} {', '.join(unread)} "
-                             f"not read ({takes}); a write goes in the payload: nothing done"))
-        query.reply_err(json.dumps({"ok": False, "error": why}).encode())
-        self.inputs.put_nowait(("refused", "get", why))   # counted by the worker, which owns the counters
-        return True
-
-    def _refused_wildcard_write(self, key: str, query: zenoh.Query) -> bool:
-        """True if ``query`` is a write (it carries a payload) whose key expression is not
-        exactly ``key``: then it is refused here, in every queryable it reached, and none
-        acts on it. The first of the service's queryables it reaches (in declaration order)
-        replies the one error and counts it (``rejected.get``), the others stay silent, so
-        one get is one refusal however many queryables its wildcard covers."""
-        payload = query.payload
-        if payload is None or not payload.to_bytes():
-            return False
-        asked = query.key_expr
-        if str(asked) == key:
-            return False
-        first = next((k for k in self._query_keys if k.intersects(asked)), None)
-        if first is not None and str(first) == key:
-            shown = str(asked)
-            shown = shown if len(shown) <= 64 else shown[:64] + "..."
-            why = str(InputError(f"a get with a payload is a write and needs one queryable's exact key "
-                                 f"(such as {keys.service_queryable(self.config.prefix, 'mission')}), "
-                                 f"not {shown!r}: nothing done"))
-            query.reply_err(json.dumps({"ok": False, "error": why}).encode())
-            self.inputs.put_nowait(("refused", "get", why))   # counted by the worker, which owns the counters
-        query.drop()
-        return True
-
-    def _on_latest(self, topic: str, key: str, query: zenoh.Query) -> None:
-        """The latest sample of ``topic``, under its own key: for plans one reply per
-        vehicle, newest last (``?vehicle=N`` for one, N spelled as in the vehicle's keys; any
-        other, or a vehicle the service does not have, is an error reply counted
-        ``rejected.get``); no reply before the first sample. These are reads: a get with a
-        payload (a write) is an error reply, counted ``rejected.<topic>``."""
-        if query.payload is not None and query.payload.to_bytes():
-            why = read_only_refusal(topic)
-            query.reply_err(json.dumps({"ok": False, "error": why}).encode())
-            self.inputs.put_nowait(("refused", topic, why))   # counted by the worker, which owns the counters
-            return
-        latest = self.latest.of(topic)
-        want = None
-        if topic == "plan":
-            try:
-                want = self._selected_vehicle(query.parameters)
-            except InputError as exc:
-                query.reply_err(json.dumps({"ok": False, "error": str(exc)}).encode())
-                self.inputs.put_nowait(("refused", "get", str(exc)))
-                return
-        for slot, payload in latest.items():
-            if want is None or want == slot:
-                query.reply(key, payload)
-
-    def _selected_vehicle(self, parameters: zenoh.Parameters) -> int | None:
-        """The vehicle a plan selector's ``vehicle=N`` names (None: all); InputError if it
-        names it twice, spells it otherwise than its keys do, or names no vehicle of the
-        service."""
-        given = [value for name, value in parameters if name == "vehicle"]
-        if not given:
-            return None
-        vehicles = ", ".join(map(str, self.config.vehicles))
-        if len(given) > 1:
-            raise InputError(f"vehicle= is given {len(given)} times: name one vehicle (vehicles: {vehicles})")
-        try:
-            vehicle = keys.parse_vehicle(given[0])
-        except InputError as exc:
-            raise InputError(f"vehicle= names no vehicle of this service: {exc} (vehicles: {vehicles})") from None
-        if vehicle not in self.config.vehicles:
-            raise InputError(f"vehicle={vehicle} names no vehicle of this service (vehicles: {vehicles})")
-        return vehicle
+        self.queryables.declare(self.session, key, lambda q, topic=topic, key=key: self.latest.answer(topic, key, q))
 
     # -- callbacks (enqueue only) ----------------------------------------------------------
     def _on_mavlink(self, vehicle: int, msg: Any) -> None:
