@@ -318,7 +318,7 @@ class CommandOrder:
         #: vehicle -> arrivals (monotonic s, oldest first) of its link's inputs handed to the
         #: worker's queue and not taken yet: appended on the link's thread, taken by the worker
         self._link_inputs: dict[int, collections.deque] = {v: collections.deque() for v in vehicles}
-        #: the requests waiting (:meth:`take`), oldest first, and the starts and resumes behind
+        #: the requests waiting (:meth:`due`), oldest first, and the starts and resumes behind
         #: them: (arrived, vehicles, name, query, payload, monotonic s the worker took it off its queue)
         self._waiting: collections.deque = collections.deque()
 
