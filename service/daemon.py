@@ -40,6 +40,7 @@ finishes the current update, flushes the journal and closes the session.
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import os
@@ -58,11 +59,12 @@ from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.signing import PayloadKeys, SigningConfig, load_key
 from robustloc.bridges.tlog import CLOSE_TIMEOUT, TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
-from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError
-from robustloc.service.api import health_now
+from robustloc.errors import ConfigError, InputError, RobustlocError, StorageError, shown
+from robustloc.service.api import health_now, unread_refusal
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.heap import pin_mmap_threshold
+from robustloc.service.intake import MAX_PAYLOAD
 from robustloc.service.journal import (
     Journal,
     JournalError,
@@ -93,6 +95,9 @@ MAX_QUEUE_BYTES = 32 << 20
 DRAIN_BATCH = 4096
 #: bearings Zenoh's channel holds for the pump thread (see Service._pump_bearings)
 BEARING_CHANNEL = 4096
+#: bearing publishers (Zenoh source ids) whose vehicle the sample-miss listener can name: the
+#: latest heard; a miss of one forgotten is counted without its vehicle ("a sensor")
+BEARING_SOURCES = 4096
 SNAPSHOT_AGE = 0.1       # s the state/health snapshot may lag while inputs are queued
 #: bytes of frames a vehicle's link may hold undecoded (MavlinkLink ``inbox_bytes``, counted as
 #: INBOX_OVERHEAD + each frame's): about 45 000 of a SITL's telemetry frames, 12 minutes of its
@@ -194,7 +199,7 @@ class Service:
         #: the queryables, a get they may not answer refused before their handler
         self.queryables = Queryables(config.prefix, self.inputs.put_nowait)
         #: the requests for the worker, in their lane (answered by it, or by their expiry)
-        self.requests = Requests(self.inputs, self._refuse_query, self.worker_problems)
+        self.requests = Requests(self.inputs, self._refuse_query, self.worker_problems, lambda: len(self.order))
         #: starts and resumes waiting (on the worker) for the frames of their vehicles from before them
         self.order = CommandOrder(config.vehicles, self._undelivered_since, config.backlog_grace)
         #: the state and health snapshots reads are answered from (refreshed by the worker)
@@ -212,7 +217,8 @@ class Service:
         self.drain_batch = DRAIN_BATCH
         #: called as listener(topic, payload) after each publish, on the worker: must only enqueue
         self.listeners: list[Any] = []
-        self._bearing_sources: dict[str, int] = {}   # a bearing publisher's id -> its vehicle
+        # a bearing publisher's id -> its vehicle, the BEARING_SOURCES latest (any peer can make new ids)
+        self._bearing_sources: collections.OrderedDict[str, int] = collections.OrderedDict()
 
     @property
     def dropped(self) -> int:
@@ -290,6 +296,9 @@ class Service:
             for name in keys.SERVICE_QUERYABLES:
                 self.queryables.declare(self.session, keys.service_queryable(p, name),
                                         lambda q, name=name: self._on_query(name, q))
+            # a put (or delete) on a queryable's key does nothing: refused and counted, so a client
+            # that puts its request instead of a get with a payload sees why nothing happened
+            self._subs.append(self.session.declare_subscriber(f"{p}/service/**", self._on_put_to_queryable))
             self._watch_other_services()
             self._token = self.session.liveliness().declare_token(keys.liveliness_service(p))
             self._instance_token = self.session.liveliness().declare_token(
@@ -557,7 +566,11 @@ class Service:
             return
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
         if sample.source_info is not None:   # whose bearings a sample-miss event is about
-            self._bearing_sources[str(sample.source_info.source_id)] = vehicle
+            source = str(sample.source_info.source_id)
+            self._bearing_sources[source] = vehicle
+            self._bearing_sources.move_to_end(source)
+            if len(self._bearing_sources) > BEARING_SOURCES:   # the longest silent is forgotten
+                self._bearing_sources.popitem(last=False)
         self.inputs.put(("bearing", vehicle, sample.payload.to_bytes(), time.perf_counter(), attachment))
 
     def _on_bearing_miss(self, miss: Any) -> None:
@@ -578,7 +591,26 @@ class Service:
         except zenoh.ZError:
             pass
 
+    def _on_put_to_queryable(self, sample: zenoh.Sample) -> None:
+        """A sample put on ``<prefix>/service/**``, where only queryables are: nothing is done
+        with it (its payload is not read); one counted refusal, ``rejected.put``."""
+        what = "delete" if sample.kind == zenoh.SampleKind.DELETE else "put"
+        why = str(InputError(f"a {what} on {shown(str(sample.key_expr))} does nothing: the service's requests are "
+                             "gets (a get with a payload is a write): nothing done"))
+        self.inputs.put_nowait(("refused", "put", why))   # counted by the worker, which owns the counters
+
     def _on_query(self, name: str, query: zenoh.Query) -> None:
+        size = 0 if query.payload is None else len(query.payload)
+        if size > MAX_PAYLOAD:
+            # refused unread at the door: a flood of large requests is neither copied nor held
+            # for the worker (the lane would hold each until its turn); the reply is the one the
+            # worker gave it (an ordinary reply, {"ok": false, ...})
+            why = unread_refusal(name, size)
+            query.reply(keys.service_queryable(self.config.prefix, name),
+                        json.dumps({"ok": False, "error": why}).encode())
+            query.drop()
+            self.inputs.put_nowait(("refused", name, why))   # counted by the worker, which owns the counters
+            return
         payload = query.payload.to_bytes() if query.payload is not None else b""
         # reads, answered here and now (whatever the worker's backlog); a payload is the worker's (a write)
         if name in ("state", "health", "config") and not payload:
@@ -595,9 +627,12 @@ class Service:
         self.requests.put(name, query, payload)
 
     def _take_requests(self, core: ServiceCore) -> None:
-        """Answer the requests that are due (:meth:`Requests.due`)."""
-        for item in self.requests.due():
-            self._handle(core, item, time.monotonic())
+        """Answer the requests that are due (:meth:`Requests.take_due`), in their order."""
+        while (item := self.requests.take_due()) is not None:
+            try:
+                self._handle(core, item, time.monotonic())
+            finally:
+                self.requests.in_hand = 0   # answered, or waiting in the command order
 
     def _refuse_query(self, name: str, query: zenoh.Query, problems: list[str]) -> None:
         why = f"service/{name}: not answered, nothing done: {'; '.join(problems)}"

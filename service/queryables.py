@@ -12,7 +12,7 @@ from typing import Any
 import zenoh
 
 from robustloc.bridges import keys
-from robustloc.errors import InputError
+from robustloc.errors import InputError, shown
 
 #: the selector parameters each queryable (by the last part of its key) reads; any other
 #: (Zenoh's own, ``_``-prefixed, aside) is refused, not ignored
@@ -70,18 +70,16 @@ class Queryables:
         replies the one error and counts it (``rejected.get``), the others stay silent, so
         one get is one refusal however many queryables its wildcard covers."""
         payload = query.payload
-        if payload is None or not payload.to_bytes():
+        if payload is None or not len(payload):   # (its length: a large payload is not copied to tell)
             return False
         asked = query.key_expr
         if str(asked) == key:
             return False
         first = next((k for k in self._keys if k.intersects(asked)), None)
         if first is not None and str(first) == key:
-            shown = str(asked)
-            shown = shown if len(shown) <= 64 else shown[:64] + "..."
             why = str(InputError(f"a get with a payload is a write and needs one queryable's exact key "
                                  f"(such as {keys.service_queryable(self.prefix, 'mission')}), "
-                                 f"not {shown!r}: nothing done"))
+                                 f"not {shown(str(asked))}: nothing done"))
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
             self.count(("refused", "get", why))
         query.drop()

@@ -81,7 +81,7 @@ class LatestSamples:
         other, or a vehicle the service does not have, is an error reply counted
         ``rejected.get``); no reply before the first sample. These are reads: a get with a
         payload (a write) is an error reply, counted ``rejected.<topic>``."""
-        if query.payload is not None and query.payload.to_bytes():
+        if query.payload is not None and len(query.payload):
             why = read_only_refusal(topic)
             query.reply_err(json.dumps({"ok": False, "error": why}).encode())
             self.count(("refused", topic, why))

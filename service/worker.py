@@ -6,7 +6,8 @@ state it alone uses (the daemon's module docstring has the threads they serve):
   service is behind on its input;
 - :class:`Requests`: the requests' lane, in arrival order, with the places a stop or pause
   alone may take (URGENT_RESERVE), each request stamped with the inputs put before it and
-  answered by the worker or, after QUERY_TIMEOUT s, by its expiry;
+  answered by the worker or, after QUERY_TIMEOUT s, by its expiry (the starts and resumes
+  the CommandOrder holds count in its MAX_REQUESTS);
 - :class:`CommandOrder`: a start or resume taken after every frame of its vehicles that
   arrived before it (and before any that arrived after), at most ORDER_WAIT s late;
 - :class:`Watchdog`: whether the worker loops (the heartbeat, health and the requests the
@@ -200,13 +201,16 @@ class Requests:
     (until the worker or the expiry takes it: only the one that does answers it), and in the
     lane, in arrival order, stamped with the inputs put before it. ``refuse(name, query,
     problems)`` answers a request with an error (nothing done); ``problems()``: why the worker
-    is not working now (empty when it is)."""
+    is not working now (empty when it is); ``also_waiting()``: the requests taken out of the
+    lane that still wait for the worker (the starts and resumes of the CommandOrder), which
+    hold a place in it."""
 
     def __init__(self, inputs: Inputs, refuse: Callable[[str, Any, list[str]], None],
-                 problems: Callable[[], list[str]]) -> None:
+                 problems: Callable[[], list[str]], also_waiting: Callable[[], int]) -> None:
         self.inputs = inputs
         self.refuse = refuse
         self.problems = problems
+        self.also_waiting = also_waiting
         #: requests queued for the worker: id -> (monotonic s it arrived and queued, name, query); the worker or
         #: the expiry (the heartbeat thread) takes each out, and only the one that does answers it
         self.queries: dict[int, tuple[float, str, Any]] = {}
@@ -214,10 +218,11 @@ class Requests:
         self.next_id = 0
         #: the lane, in arrival order: (inputs put before it, a stop or pause, name, query, payload,
         #: id); the worker takes each once it has handled the inputs put before it, and every one
-        #: up to a stop or pause at its next step (:meth:`due`)
+        #: up to a stop or pause at its next step (:meth:`take_due`)
         self._lane: collections.deque = collections.deque()
         self._lane_lock = threading.Lock()
         self._urgent = 0   # stops and pauses in the lane
+        self.in_hand = 0   # 1 while the worker handles a request it took out of the lane (reset by it)
         self.ahead = 0     # requests taken ahead of inputs put before them (with a stop or pause)
 
     def __len__(self) -> int:
@@ -231,7 +236,8 @@ class Requests:
         before it; a stop or pause (:func:`is_urgent`) at the worker's next step, ahead of
         them, and never refused for a full input queue (it only makes the service do less, so
         the inputs that came before it are as well handled after). Any other request that
-        finds the worker's queue full, and any that finds the lane full, is refused at once
+        finds the worker's queue full, and any that finds the lane full (MAX_REQUESTS, the starts
+        and resumes waiting for their vehicles' frames counted in it), is refused at once
         (nothing done, counted): ask again."""
         urgent = is_urgent(name, payload)
         with self._queries_lock:
@@ -241,8 +247,10 @@ class Requests:
         inputs = self.inputs.queue
         why = None
         with self._lane_lock:
-            if len(self._lane) >= MAX_REQUESTS - (0 if urgent else URGENT_RESERVE):
-                why = f"{len(self._lane)} requests wait for the worker: ask again"
+            # the starts and resumes waiting for their vehicles' frames (also_waiting) wait for it too
+            waiting = len(self._lane) + self.in_hand + self.also_waiting()
+            if waiting >= MAX_REQUESTS - (0 if urgent else URGENT_RESERVE):
+                why = f"{waiting} requests wait for the worker: ask again"
             elif not urgent and inputs.full():
                 why = f"the worker is behind on its input ({inputs.qsize()} inputs queued): ask again"
             else:
@@ -254,23 +262,26 @@ class Requests:
             return
         self.inputs.wake()
 
-    def due(self) -> Iterator[tuple]:
-        """The requests that are due, as the worker's inputs ``("query", name, query, payload,
-        id)``, oldest first: each once every input put before it is handled, and, while a stop
-        or pause waits, every one up to it at once (in their order)."""
-        while self._lane:
-            with self._lane_lock:
-                if not self._lane:
-                    return
-                after, urgent, name, query, payload, qid = self._lane[0]
-                ahead = after > self.inputs.handled
-                if ahead and not self._urgent:
-                    return
-                self._lane.popleft()
-                self._urgent -= urgent
-            if ahead:
-                self.ahead += 1
-            yield ("query", name, query, payload, qid)
+    def take_due(self) -> tuple | None:
+        """The oldest request that is due, as the worker's input ``("query", name, query,
+        payload, id)`` (None: none is): one once every input put before it is handled, and,
+        while a stop or pause waits, every one up to it at once (in their order). It is
+        ``in_hand`` until the worker resets that (answered, or waiting in the CommandOrder)."""
+        if not self._lane:
+            return None
+        with self._lane_lock:
+            if not self._lane:
+                return None
+            after, urgent, name, query, payload, qid = self._lane[0]
+            ahead = after > self.inputs.handled
+            if ahead and not self._urgent:
+                return None
+            self._lane.popleft()
+            self.in_hand = 1   # until it is answered or waits in the CommandOrder
+            self._urgent -= urgent
+        if ahead:
+            self.ahead += 1
+        return ("query", name, query, payload, qid)
 
     def take(self, qid: int) -> float | None:
         """Take request ``qid`` to answer it: its arrival (monotonic s), None if it was answered
