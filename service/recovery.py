@@ -312,10 +312,10 @@ class Recovery:
                 vs.target, vs.heading = tuple(p["target"][:2]), p["heading"]
                 # the vehicle's reported destination after the restart is judged against the
                 # last two (the last may not have been sent: the one before stands then)
-                vs.expect_target(*vs.target, self.clock())
-                while len(vs.own_targets) > 2:
-                    vs.own_targets.popleft()
-                vs.target_shown = True
+                vs.reports.expect(*vs.target, self.clock())
+                while len(vs.reports.own) > 2:
+                    vs.reports.own.popleft()
+                vs.reports.shown = True
                 vs.phase, vs.plan_time = Phase.MOVING, float(p["time"])
                 vs.count_plan()
                 last_plans[v] = p   # made a Plan once, after the replay: only the last is kept
@@ -433,7 +433,7 @@ class Recovery:
             vs.restore_arrival(arrived, self.clock())
 
     def _restore_origin(self, ev: JournalEvent) -> None:
-        """A journaled world-frame origin (:meth:`VehicleControl._on_origin`): the world
+        """A journaled world-frame origin (:meth:`OriginWatch.on_origin`): the world
         frame's again, as latched then, so the restored estimate maps through it before any
         vehicle is heard. A journal of a version before these events has none: the origin is
         then learnt again from the vehicles. A vehicle reporting another one after the
@@ -485,7 +485,7 @@ class Recovery:
             finally:
                 vs.telemetry.clear()   # live telemetry only from the vehicle
             vs.plan_time = plan.time
-            vs.expect_target(*vs.target, self.clock())   # the dead service may have sent it
+            vs.reports.expect(*vs.target, self.clock())   # the dead service may have sent it
             plans.append((plan, journaled_plan(plan)))
         if plans:
             self.journal.append_many([("plan", p.vehicle, d) for p, d in plans])

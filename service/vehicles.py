@@ -34,11 +34,11 @@ next from where the vehicle is (:meth:`VehicleState.handed_back`). The one confi
 armed) seen when the service's link to the vehicle comes back (its heartbeat was lost, or
 the service restarted), and only when the vehicle's own words say it was its GCS failsafe
 (Rover's "GCS Failsafe" or "GCS Failsafe Cleared", GCS_FAILSAFE_TEXTS) and no other ground
-station was heard driving it around the outage (:meth:`VehicleState.failsafe_evidence`): a
+station was heard driving it around the outage (:func:`failsafe_watch.failsafe_evidence`): a
 station's HOLD made while the service heard nothing looks the same on the wire. Until the
 words come (at most ``heartbeat_timeout`` s of arrivals) nothing is sent; without them the
-human wins (:attr:`VehicleState.failsafe_wait`). One failsafe is taken back once: a failsafe's
-mode seen after that, in the window or not, is a new change (:attr:`VehicleState.failsafe_taken`). Across
+human wins (:attr:`FailsafeFacts.wait`). One failsafe is taken back once: a failsafe's
+mode seen after that, in the window or not, is a new change (:attr:`FailsafeFacts.taken`). Across
 a restart the same rule holds: what the service left each vehicle in (ready, its own
 change, a reboot) is journaled as a ``control`` event with a ``link`` field, and the first
 heartbeat after the restart is judged against it (:attr:`VehicleState.left_as`); a takeover
@@ -63,7 +63,6 @@ from __future__ import annotations
 import enum
 import logging
 import math
-import re
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -86,17 +85,19 @@ from robustloc.bridges.autopilot import (
     MissionAck,
     MissionRequest,
     ReportedTarget,
-    DataStream,
-    MessageInterval,
-    RequestMessage,
     SetMode,
     TAKEOVER_COMMANDS,
     StatusText,
     SystemTime,
 )
-from robustloc.bridges.geodesy import geodetic_to_local, is_geodetic_point
 from robustloc.graphs.archive import HOT_ROWS, Rows
 from robustloc.scenario_files import float32_problem
+from robustloc.service.failsafe_watch import (
+    CHANGED_BEFORE_WORDS, NOT_RESUMED, FailsafeFacts, FailsafeWatch)
+from robustloc.service.origins import OriginRequests, OriginWatch
+from robustloc.service.sources import SourceFilter
+from robustloc.service.target_reports import DestinationWatch, TargetReports
+from robustloc.service.telemetry_rates import RateRequests, TelemetryRates, median_gap
 
 log = logging.getLogger(__name__)
 
@@ -123,28 +124,10 @@ TWO_CLOCKS_WINDOW = 10.0
 #: s of wall time health names bearings of a vehicle lost in transit (beyond its sensor's cache),
 #: or refused for a time in a gap of its telemetry (its frames lost on the way)
 MISSED_WINDOW = 60.0
-#: MAV_CMD_REQUEST_MESSAGE of GPS_GLOBAL_ORIGIN sent to a vehicle whose origin has not come
-#: (ArduPilot sends it once when its EKF origin is set; a vehicle without GPS may never have one)
-ORIGIN_REQUESTS = 5
-#: how many times (``command_retry`` s apart) the service reads a vehicle's failsafe parameters
-#: (:meth:`VehicleControl.ask_failsafe_params`) before it gives up: then they stay unknown
-PARAM_READS = 5
-#: the telemetry the service reads at its rate (``telemetry_rate_hz``): message id -> the
-#: REQUEST_DATA_STREAM group that holds it on ArduPilot (SRn_POSITION, SRn_EXTRA1)
-RATE_MESSAGES = {M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: M.MAV_DATA_STREAM_POSITION,
-                 M.MAVLINK_MSG_ID_ATTITUDE: M.MAV_DATA_STREAM_EXTRA1}
-#: times (one per ``command_retry``) the rate is asked for while its COMMAND_ACKs have not come
-RATE_REQUESTS = 3
-#: samples of a message whose median interval tells the rate the vehicle sends it at
-RATE_SAMPLES = 5
-#: a message whose median interval is within this factor of the one asked for is at the rate already
-RATE_SLACK = 1.25
 #: GUIDED / arm commands (one per ``command_retry``) a vehicle may take without becoming
 #: ready before health says so (``vehicles_not_ready``): its pre-arm checks fail, or it
 #: ignores the commands
 NOT_READY_COMMANDS = 5
-#: other system ids remembered per vehicle key (a vehicle with another SYSID_THISMAV, a bridge's mix-up)
-MAX_OTHER_SYSTEMS = 8
 #: s of the vehicle's clock a first position waits for an ATTITUDE (the start pose's heading)
 #: before the vehicle is registered at heading 0 (counted: ``vehicle.no_attitude``)
 ATTITUDE_GRACE = 2.0
@@ -152,33 +135,6 @@ ATTITUDE_GRACE = 2.0
 #: position (a vehicle waiting for a target); longer than ATTITUDE_GRACE, so that input held
 #: up on the way (a stalled link, then a burst) is not taken for a missing ATTITUDE
 ATTITUDE_WALL_GRACE = 10.0
-#: two vehicles' EKF origins further apart than this (m) put their local frames apart
-ORIGINS_AGREE_M = 0.05
-#: a guided target the vehicle reports is one the service sent when within this (m) of it,
-#: plus TARGET_REPORT_REL of its distance from the origin: degE7 rounds to 1.1 cm, and an
-#: autopilot's own flat-earth conversion drifts from ours by a part in 1e4 over kilometres
-TARGET_REPORT_M = 0.05
-TARGET_REPORT_REL = 1e-3
-#: the service's own targets remembered per vehicle until one it sent later is reported
-OWN_TARGETS = 64
-#: the modes an autopilot's failsafe enters (ArduPilot Rover FS_ACTION: Hold, RTL, SmartRTL),
-#: armed: only these, seen just after the service's link came back, can be its own failsafe's
-FAILSAFE_MODES = frozenset((autopilot.Mode.HOLD, autopilot.Mode.RTL, autopilot.Mode.SMART_RTL))
-#: the words ArduPilot Rover says of its GCS failsafe (Rover/failsafe.cpp, STATUSTEXT): "GCS
-#: Failsafe" (WARNING) as it takes its FS_ACTION, "GCS Failsafe Cleared" (INFO) once the
-#: heartbeat of its SYSID_MYGCS comes back, before any heartbeat that is not MAV_STATE_CRITICAL.
-#: The words of another failsafe ("Radio Failsafe": its RC link's; "EKF failsafe!": its EKF's,
-#: which enters HOLD) name no failsafe of the service's link (:func:`failsafe_words`)
-GCS_FAILSAFE_TEXTS = ("GCS Failsafe", "GCS Failsafe Cleared")
-#: Rover's words of any failsafe event: "<type> Failsafe", "<type> Failsafe Cleared"
-#: (Rover/failsafe.cpp), "EKF failsafe!", "EKF failsafe cleared" (Rover/ekf_check.cpp)
-FAILSAFE_TEXT = re.compile(r"(?P<kind>[A-Za-z][A-Za-z0-9 ]*) failsafe(!| cleared)?", re.IGNORECASE)
-#: what follows a takeover's reason when ``auto_resume_after_own_failsafe`` did not take the vehicle
-#: back (then why not: health's ``not_resumed``)
-NOT_RESUMED = "; not resumed (auto_resume_after_own_failsafe): "
-#: why a failsafe's mode after an outage is not taken back when the vehicle never said it was its GCS failsafe
-NO_FAILSAFE_WORDS = ('no word of a GCS failsafe from the vehicle ("GCS Failsafe" or "GCS Failsafe Cleared") '
-                     "within heartbeat_timeout s of that heartbeat")
 
 
 class Link(enum.StrEnum):
@@ -221,27 +177,10 @@ class Mission(enum.StrEnum):
     COMPLETED = "completed"
 
 
-def failsafe_words(text: str) -> bool | None:
-    """What an autopilot's STATUSTEXT says of a failsafe event, in Rover's words
-    (FAILSAFE_TEXT): True, its GCS failsafe (GCS_FAILSAFE_TEXTS); False, another failsafe
-    ("Radio Failsafe", "EKF failsafe!"); None, no failsafe event ("PreArm: Throttle below
-    failsafe", "Mode HOLD")."""
-    text = text.strip()
-    if text in GCS_FAILSAFE_TEXTS:
-        return True
-    return False if FAILSAFE_TEXT.fullmatch(text) else None
-
-
 def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
     """A bearing's identity for the duplicate check: (sensor, seq, time); a sensor that
     does not number its bearings (seq 0) is told apart by its azimuth as well."""
     return (sensor, seq, time) if seq else (sensor, 0, time, azimuth)
-
-
-def median_gap(times: list[float]) -> float:
-    """The median of the increasing intervals between ``times`` (s); 0 without one."""
-    gaps = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
-    return gaps[len(gaps) // 2] if gaps else 0.0
 
 
 def interpolation_error(max_acceleration: float, since: float, until: float) -> float:
@@ -315,19 +254,9 @@ class VehicleState:
     journaled_link: str | None = None   # the last link fact journaled of it: ready, own-change, rebooted
     unix_offset: float | None = None  # s: Unix time - boot time, from its SYSTEM_TIME
     origin: tuple[float, float, float] | None = None   # its EKF origin (lat deg, lon deg, alt m), GPS_GLOBAL_ORIGIN
-    origin_wall: float | None = None  # wall of its first heartbeat, then of the last request for the origin
-    origin_requests: int = 0
-    origin_asked: bool = False        # the service's request for the origin awaits its COMMAND_ACK
-    attitude_times: deque = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))   # its ATTITUDEs' clock s
-    #: the telemetry rate (VehicleControl.ask_telemetry_rates): the message ids found at it,
-    #: answered or given up on; the one whose SET_MESSAGE_INTERVAL is in flight (None: none),
-    #: the requests sent of it, wall s of the last request or answer; vehicle clock s after
-    #: which its samples tell the rate it sends at (a silence, maybe a boot, starts it afresh)
-    rate_settled: set = field(default_factory=set)
-    rate_pending: int | None = None
-    rate_requests: int = 0
-    rate_wall: float = -math.inf
-    rate_since: dict = field(default_factory=dict)
+    origin_asks: OriginRequests = field(default_factory=OriginRequests)   # (:class:`~robustloc.service.origins.OriginWatch`)
+    #: its telemetry-rate requests (:class:`~robustloc.service.telemetry_rates.TelemetryRates`)
+    rates: RateRequests = field(default_factory=RateRequests)
     unmapped: list = field(default_factory=list)   # Unix-stamped Bearings before the first SYSTEM_TIME
     bearings_used: int = 0           # its bearings the estimator took (its first look is one)
     bearings_refused: int = 0        # its bearings refused since it last had one accepted
@@ -341,38 +270,15 @@ class VehicleState:
     #: the service has asked for GUIDED (SET_MODE) since a heartbeat last showed it: a change
     #: into GUIDED is then its own, and otherwise someone else's (as any other mode's)
     guided_asked: bool = False
-    #: targets (x, y m) the service sent, oldest first, from the one the vehicle last reported
-    #: on (:meth:`reports_own_target`)
-    own_targets: deque = field(default_factory=lambda: deque(maxlen=OWN_TARGETS))
-    own_target_wall: float | None = None   # wall s the first of them was sent
-    target_shown: bool = False       # a report has shown one of them
-    #: clock s (of arrivals, the transport's stamps) until which no target is sent, waiting for
-    #: the vehicle to report its destination (after an outage: its link lost, or the service
-    #: down, in GUIDED the whole time): one the service did not send is an operator's "fly to
-    #: here" made meanwhile, which a target sent first would overwrite unseen; it ends once an
-    #: input of the vehicle that arrived after it is taken (:attr:`arrived_last`: a report that
-    #: arrived before it has been taken by then, whenever a stalled worker took them); None: no
-    #: wait (also once the vehicle leaves GUIDED/armed or is its operator's: its next GUIDED is
-    #: judged by that mode change)
-    report_gate: float | None = None
+    #: the targets the service sent it and the destinations it reported, the report gate
+    #: (:class:`~robustloc.service.target_reports.DestinationWatch`)
+    reports: TargetReports = field(default_factory=TargetReports)
     #: clock s the newest message of its autopilot the service took arrived (the transport's stamp)
     arrived_last: float = -math.inf
     #: s: the longest its autopilot was quiet (no message of it arrived) since its last
     #: heartbeat, to the message being taken: a silence of every message, not one heartbeat
     #: lost beside its telemetry, may be a boot
     quiet_longest: float = 0.0
-    #: clock s the vehicle's latest reported destination (POSITION_TARGET_*) arrived, None: none
-    #: since the service heard it (its SRn_EXT_STAT may be 0); against :attr:`back_wall`
-    report_wall: float | None = None
-    #: the vehicle had reported a destination before the outage the gate waits after: it streams
-    #: them, so none at all once it is back means it has none (its GUIDED was entered again)
-    gate_expects_report: bool = False
-    #: system -> arrival (clock s) of the vehicle's last MISSION_REQUEST to it
-    mission_requests: dict = field(default_factory=dict)
-    #: (station, arrival clock s) of an accepted MISSION_ACK to another station that followed
-    #: no MISSION_REQUEST (a guided waypoint, or a clear of the plan) while the vehicle
-    #: reports its destination: the next report tells which (:meth:`VehicleControl._on_mission_ack`)
-    ack_unexplained: tuple[int, float] | None = None
     steps: int = 0
     last_bearing_time: float = -math.inf
     held: list = field(default_factory=list)        # (wall, Bearing) waiting for telemetry
@@ -390,28 +296,12 @@ class VehicleState:
     #: newest sample then: when its operator took it, if so); judged by its clock
     #: (:meth:`VehicleControl._judge_boot_like`)
     boot_like: tuple[str, float, float] | None = None
-    #: arrival (clock s) of the autopilot's last STATUSTEXT of its GCS failsafe (:func:`failsafe_words`)
-    gcs_failsafe_said: float | None = None
-    #: (text, arrival clock s) of its last STATUSTEXT that names another failsafe
-    other_failsafe_said: tuple[str, float] | None = None
     #: (system, clock s) of the last other ground station heard driving it: a command on its
     #: key, or the vehicle's accepted answer to one (also while its link is lost)
     station_heard: tuple[int, float] | None = None
-    #: a failsafe's mode seen just after its link came back, with ``auto_resume_after_own_failsafe``
-    #: and no word of the vehicle's yet: (the reason it is its operator's if none comes, the
-    #: arrival clock s by which it must); nothing is sent meanwhile but the read of its failsafe's
-    #: parameters (:meth:`VehicleControl.ask_failsafe_params`; :meth:`VehicleControl._judge_failsafe_wait`)
-    failsafe_wait: tuple[str, float] | None = None
-    #: :attr:`back_wall` of the outage whose failsafe was taken back as the vehicle's own: the
-    #: window after it is spent (a failsafe's mode seen next in it is a new change, a pilot's)
-    failsafe_taken: float | None = None
-    #: the station whose heartbeat its GCS failsafe watches (its SYSID_MYGCS, or MAV_GCS_SYSID)
-    #: and its FS_ACTION, as its PARAM_VALUEs said (any station's read or set: the vehicle's
-    #: value either way); None: not known
-    failsafe_station: int | None = None
-    failsafe_action: int | None = None
-    param_reads: int = 0              # PARAM_REQUEST_READ rounds sent (:meth:`VehicleControl.ask_failsafe_params`)
-    param_read_wall: float | None = None   # wall s of the last of them
+    #: what it said of its failsafes, and its failsafe's parameters
+    #: (:class:`~robustloc.service.failsafe_watch.FailsafeWatch`)
+    failsafe: FailsafeFacts = field(default_factory=FailsafeFacts)
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
     #: arrivals (clock s) of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
@@ -425,7 +315,7 @@ class VehicleState:
     suspect: list = field(default_factory=list)   # (Bearing, Unix stamp) that came while the telemetry was behind
     accepted: dict = field(default_factory=dict)    # hash(bearing_key) -> (time, azimuth)
     other_systems: set = field(default_factory=set)  # other system ids that sent frames on its key
-    #: components on its system id that are not its autopilot (VehicleControl._other_component)
+    #: components on its system id that are not its autopilot (SourceFilter._other_component)
     other_components: set = field(default_factory=set)
     #: of those, the components whose heartbeat says it is an autopilot's (not the configured
     #: ``autopilot_component``: a PX4 with another MAV_COMP_ID, a second autopilot, a spoof)
@@ -507,42 +397,6 @@ class VehicleState:
         self.blind_moves = self.blind_moves + 1 if self.bearings_used == self.bearings_at_plan else 0
         self.bearings_at_plan = self.bearings_used
 
-    def failsafe_evidence(self, margin: float, system_id: int, reads_left: bool) -> tuple[bool | None, str]:
-        """Whether the failsafe's mode it was found in as its link came back is its GCS failsafe
-        for the service's lost link, on what was heard since the outage began (its last
-        heartbeat before the loss; after a restart of ours, since the start): (True, ""): its
-        own words say so (GCS_FAILSAFE_TEXTS), no other station was heard and its parameters
-        agree (:meth:`failsafe_setup`); (False, why not): a ground station was heard driving it
-        from ``margin`` s before the outage, its words name another failsafe, or its parameters
-        do not agree; (None, ...): no word of it, or of its parameters, yet. Where it is not
-        known, the human wins: only True lets ``auto_resume_after_own_failsafe`` take it back."""
-        since = -math.inf if self.back_after_restart or self.lost_heard is None else self.lost_heard
-        if self.station_heard is not None and self.station_heard[1] >= since - margin:
-            return False, f"a ground station (system {self.station_heard[0]}) was heard driving it around the outage"
-        if self.other_failsafe_said is not None and self.other_failsafe_said[1] >= since:
-            return False, (f'its own words name another failsafe ("{self.other_failsafe_said[0]}"), not the GCS '
-                           "failsafe of the service's link")
-        if self.gcs_failsafe_said is not None and self.gcs_failsafe_said >= since:
-            return self.failsafe_setup(system_id, reads_left)
-        return None, ""
-
-    def failsafe_setup(self, system_id: int, reads_left: bool) -> tuple[bool | None, str]:
-        """Whether its failsafe's parameters make its mode the GCS failsafe of the service's link:
-        its GCS failsafe watches ``system_id`` (SYSID_MYGCS) and its mode is one FS_ACTION
-        enters (autopilot.FS_ACTION_MODES). (None, why): not read yet, ``reads_left``; (False,
-        why not) else, unknown included: the human wins."""
-        if self.failsafe_station is None or self.failsafe_action is None:
-            missing = " and ".join(n for n, v in (("SYSID_MYGCS", self.failsafe_station),
-                                                  ("FS_ACTION", self.failsafe_action)) if v is None)
-            return (None if reads_left else False), f"its {missing} not known (PARAM_REQUEST_READ unanswered)"
-        if self.failsafe_station != system_id:
-            return False, (f"its GCS failsafe watches system {self.failsafe_station} (SYSID_MYGCS), not the "
-                           f"service's {system_id}: another station's link")
-        if self.mode not in autopilot.FS_ACTION_MODES.get(self.failsafe_action, ()):
-            return False, (f"{autopilot.mode_name(self.mode)} is not what its FS_ACTION {self.failsafe_action} "
-                           "enters: changed by a human")
-        return True, ""
-
     def handed_back(self) -> None:
         """Its operator hands it back (a resume, live or read back from the journal): the
         service's again, its moves without a bearing counted from 0, and a step it was on
@@ -606,31 +460,6 @@ class VehicleState:
         want = self.own_change
         return want is not None and (want[0] is None or want[0] == mode) and (want[1] is None or want[1] == armed)
 
-    def expect_target(self, x: float, y: float, now: float) -> None:
-        """The service sends the vehicle the target (x, y) m now: a report of it is its own."""
-        if not self.own_targets:
-            self.own_target_wall = now
-        if not self.own_targets or self.own_targets[-1] != (x, y):
-            self.own_targets.append((x, y))
-
-    def forget_targets(self) -> None:
-        """The vehicle's destination is no longer the service's (an operator had it): the
-        next target sent starts the list again."""
-        self.own_targets.clear()
-        self.own_target_wall, self.target_shown = None, False
-
-    def reports_own_target(self, x: float, y: float) -> bool:
-        """A reported destination (x, y) m is one of the service's targets (TARGET_REPORT_M);
-        the ones sent before it are forgotten (the vehicle has gone past them)."""
-        for i in range(len(self.own_targets) - 1, -1, -1):
-            tx, ty = self.own_targets[i]
-            if math.hypot(x - tx, y - ty) <= TARGET_REPORT_M + TARGET_REPORT_REL * math.hypot(tx, ty):
-                for _ in range(i):
-                    self.own_targets.popleft()
-                self.target_shown = True
-                return True
-        return False
-
     def seen(self, key: tuple) -> float | None:
         """The azimuth accepted under ``key``, or None."""
         hit = self.accepted.get(hash(key))
@@ -648,31 +477,6 @@ class VehicleState:
         period = median_gap([self.telemetry[i][0] for i in range(max(0, n - 9), n)])
         self._period = (newest, period)
         return period
-
-    def sent_every(self, msg_id: int, since: float = -math.inf) -> float | None:
-        """s (vehicle clock) between the vehicle's ``msg_id`` (one of RATE_MESSAGES) as it
-        sends them now: the median interval of its last RATE_SAMPLES, of those after vehicle
-        time ``since`` s; None before those came."""
-        n = len(self.telemetry)
-        times = [self.telemetry[i][0] for i in range(max(0, n - RATE_SAMPLES), n)] \
-            if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED else list(self.attitude_times)
-        times = [t for t in times if t > since]
-        return median_gap(times) if len(times) >= RATE_SAMPLES else None
-
-    def newest_of(self, msg_id: int) -> float:
-        """Vehicle clock s of its newest ``msg_id`` (one of RATE_MESSAGES); -inf before one."""
-        if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            return self.telemetry_time
-        return self.attitude_times[-1] if self.attitude_times else -math.inf
-
-    def rates_afresh(self) -> None:
-        """Its telemetry rates are to be measured again, on samples from now on: it was
-        silent (an autopilot is while it boots, and a rebooted ArduPilot sends at its SRn_
-        rates again, the intervals a station set gone), so what was found or asked before
-        may no longer hold. A request in flight is forgotten: its answer is not waited for."""
-        self.rate_settled = set()
-        self.rate_pending, self.rate_requests = None, 0
-        self.rate_since = {m: self.newest_of(m) for m in RATE_MESSAGES}
 
     @property
     def telemetry_time(self) -> float:
@@ -742,7 +546,20 @@ class VehicleState:
 
 class VehicleControl:
     """The link and mission controller (mixed into ServiceCore; uses its vehicles,
-    journal, estimator, outputs and encoder)."""
+    journal, estimator, outputs and encoder). Its parts, each with the state it alone uses:
+    :attr:`telemetry_rates` (:class:`~robustloc.service.telemetry_rates.TelemetryRates`),
+    :attr:`failsafe_watch` (:class:`~robustloc.service.failsafe_watch.FailsafeWatch`),
+    :attr:`destination_watch` (:class:`~robustloc.service.target_reports.DestinationWatch`),
+    :attr:`origin_watch` (:class:`~robustloc.service.origins.OriginWatch`),
+    :attr:`source_filter` (:class:`~robustloc.service.sources.SourceFilter`)."""
+
+    def _start_vehicle_control(self) -> None:
+        """Make the parts (before anything is restored or handled)."""
+        self.telemetry_rates = TelemetryRates(self)
+        self.failsafe_watch = FailsafeWatch(self)
+        self.destination_watch = DestinationWatch(self)
+        self.origin_watch = OriginWatch(self)
+        self.source_filter = SourceFilter(self)
 
     def heard_at(self, vs: VehicleState) -> float | None:
         """Clock s the vehicle's autopilot's heartbeat last arrived: the transport's stamp
@@ -756,6 +573,29 @@ class VehicleControl:
         if isinstance(cmd, autopilot.ACKED_COMMANDS):
             vs.commands_unanswered += 1
         self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd, self.config.autopilot_component))
+
+    def _on_command_ack(self, vs: VehicleState, ack: CommandAck, now: float, arrived: float) -> None:
+        """A COMMAND_ACK of its autopilot, taken at ``now``, that arrived at ``arrived`` (clock s).
+        One to another system answers a ground station's command on a link the service hears
+        (one that drives the vehicle, accepted, is a takeover); one to the service answers its
+        commands, whatever it says (``commands_unanswered`` from 0), and goes to the request it
+        answers (the origin's, the telemetry rate's); a refusal of any other is named, and one
+        of its own HOLD (or disarm) is no longer expected."""
+        if ack.for_other_than(self.config.system_id):
+            # another ground station's command, answered on a link the service hears
+            self.counters["mavlink.ack_for_other"] += 1
+            if ack.accepted and ack.command in TAKEOVER_COMMANDS:
+                vs.station_heard = (ack.target_system, arrived)
+                self._taken_by_station(vs, f"system {ack.target_system} commanded it "
+                                           f"({autopilot.command_name(ack.command)}, accepted)")
+            return
+        vs.commands_unanswered = 0   # it answers the service's commands (whatever it answered)
+        if ack.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.telemetry_rates.on_ack(vs, ack, now)
+        elif not self.origin_watch.on_request_ack(vs, ack) and not ack.accepted:   # not the origin's answer
+            if vs.own_change is not None and ack.command in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM):
+                vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
+            self.reject("mavlink", f"vehicle {vs.vehicle} refused command {ack.command}: result {ack.result}")
 
     def handle_mavlink(self, vehicle: int, msg: Any, now: float, late: bool = False,
                        arrived: float | None = None) -> None:
@@ -776,20 +616,8 @@ class VehicleControl:
         if vs is None:
             self.counters["mavlink.unknown_vehicle"] += 1
             return
-        if msg.get_srcSystem() != vehicle:
-            self.counters["mavlink.wrong_system"] += 1
-            if len(vs.other_systems) < MAX_OTHER_SYSTEMS:   # shown while the service waits for it
-                vs.other_systems.add(msg.get_srcSystem())
+        if not self.source_filter.takes(vs, msg):
             return
-        if not autopilot.from_autopilot(msg, vehicle, self.config.autopilot_component):
-            self._other_component(vs, msg)
-            return
-        if msg.get_type() == "HEARTBEAT":
-            why = autopilot.not_rover(msg)
-            if why is not None:
-                self._not_rover(vs, why)
-                return
-            vs.not_rover = None
         vs.catching_up = late
         vs.quiet_longest = max(vs.quiet_longest, arrived - vs.arrived_last)
         vs.arrived_last = max(vs.arrived_last, arrived)
@@ -809,8 +637,7 @@ class VehicleControl:
                 self._clock_back(vs, tm.time, now, arrived)
             if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:
                 vs.yaw = tm.yaw
-                if math.isfinite(tm.time) and (not vs.attitude_times or tm.time > vs.attitude_times[-1]):
-                    vs.attitude_times.append(tm.time)
+                vs.rates.attitude(tm.time)
                 vs.attitude_seen = True
                 if not vs.registered and vs.first_position is not None and vs.link != Link.REBOOTED:
                     self._register_and_release(vs, now)
@@ -818,38 +645,15 @@ class VehicleControl:
             else:
                 self.reject("mavlink", f"vehicle {vehicle} ATTITUDE yaw {tm.yaw!r} out of range", publish=False)
         elif isinstance(tm, GlobalOrigin):
-            self._on_origin(vs, tm)
+            self.origin_watch.on_origin(vs, tm, rebooted=vs.link == Link.REBOOTED)
         elif isinstance(tm, CommandAck):
-            if not tm.for_other_than(self.config.system_id):
-                vs.commands_unanswered = 0   # it answers the service's commands (whatever it answered)
-            if tm.for_other_than(self.config.system_id):
-                # another ground station's command, answered on a link the service hears
-                self.counters["mavlink.ack_for_other"] += 1
-                if tm.accepted and tm.command in TAKEOVER_COMMANDS:
-                    vs.station_heard = (tm.target_system, arrived)
-                    self._taken_by_station(vs, f"system {tm.target_system} commanded it "
-                                               f"({autopilot.command_name(tm.command)}, accepted)")
-            elif tm.command == M.MAV_CMD_REQUEST_MESSAGE and vs.origin_asked:
-                # the answer to the service's own request for the origin (:meth:`ask_origins`);
-                # any other (a ground station's) is an ack like the rest
-                vs.origin_asked = False
-                self.counters[f"vehicle.request_message_{'accepted' if tm.accepted else 'refused'}"] += 1
-                if not tm.accepted:
-                    self.reject("mavlink", f"vehicle {vehicle} refused the request for its GPS_GLOBAL_ORIGIN: "
-                                           f"result {tm.result}")
-            elif tm.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-                self._on_rate_ack(vs, tm, now)
-            elif not tm.accepted:
-                if vs.own_change is not None and tm.command in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM):
-                    vs.own_change = None   # its own HOLD (or disarm) refused: no heartbeat will show it
-                self.reject("mavlink", f"vehicle {vehicle} refused command {tm.command}: result {tm.result}")
+            self._on_command_ack(vs, tm, now, arrived)
         elif isinstance(tm, ReportedTarget):
-            self._on_reported_target(vs, tm, now, arrived)
+            self.destination_watch.on_reported_target(vs, tm, now, arrived)
         elif isinstance(tm, MissionRequest):
-            if tm.target_system in vs.mission_requests or len(vs.mission_requests) < MAX_OTHER_SYSTEMS:
-                vs.mission_requests[tm.target_system] = arrived
+            self.destination_watch.on_mission_request(vs, tm, arrived)
         elif isinstance(tm, MissionAck):
-            self._on_mission_ack(vs, tm, arrived)
+            self.destination_watch.on_mission_ack(vs, tm, arrived)
         elif isinstance(tm, SystemTime):
             if tm.unix > 0 and math.isfinite(tm.unix):
                 # time_boot_ms is floored to the ms, so every sample's unix - boot is at or
@@ -862,70 +666,19 @@ class VehicleControl:
                     for b in waiting:
                         self._check_unix_bearing(vs, b, now)
         elif isinstance(tm, autopilot.ParamValue):
-            self._on_param_value(vs, tm)
-            if vs.failsafe_wait is not None and self._judge_failsafe_wait(vs) and vs.link == Link.CONFIGURING:
-                self._configure(vs, now)
+            self.failsafe_watch.on_param_value(vs, tm)
+            self._failsafe_heard(vs, now)
         elif isinstance(tm, StatusText):
             log.debug("vehicle %d: %s", vehicle, tm.text)
             vs.status_text = tm.text   # e.g. ArduPilot's "PreArm: ..." while it refuses to arm
-            said = failsafe_words(tm.text)
-            if said is not None:
-                if said:
-                    vs.gcs_failsafe_said = arrived
-                else:
-                    vs.other_failsafe_said = (tm.text.strip(), arrived)
-                if vs.failsafe_wait is not None and self._judge_failsafe_wait(vs) and vs.link == Link.CONFIGURING:
-                    self._configure(vs, now)
+            if self.failsafe_watch.on_status_text(vs, tm.text, arrived):
+                self._failsafe_heard(vs, now)
 
-    def _not_rover(self, vs: VehicleState, why: str) -> None:
-        """Its autopilot's heartbeat is none of an ArduPilot Rover's (:func:`autopilot.not_rover`:
-        PX4, a Copter or a Plane): the service would read its mode wrong and
-        command another mode than it means (its GUIDED, 15, is a Copter's AUTOTUNE), so the
-        heartbeat is not taken (nor counted as heard: a vehicle that sends only such is never
-        commanded, and one that was is lost). Counted (``mavlink.not_rover``), refused on
-        diagnostics once a reason, named by health (:attr:`VehicleState.not_rover`)."""
-        self.counters["mavlink.not_rover"] += 1
-        if vs.not_rover != why:
-            vs.not_rover = why
-            self.reject("mavlink", f"vehicle {vs.vehicle}: its autopilot's HEARTBEAT says {why}: the service reads "
-                                   "and commands ArduPilot Rover's modes (GUIDED = 15), so it is not taken and "
-                                   "nothing is sent to it")
-
-    def _other_component(self, vs: VehicleState, msg: Any) -> None:
-        """A message on the vehicle's system id that is not its autopilot's
-        (:func:`autopilot.from_autopilot`: a companion computer, a gimbal, a camera, a ground
-        station or a second autopilot on another component, each with a clock, a position
-        and a mode of its own; or a heartbeat of the autopilot's component that says it is no
-        autopilot): nothing of the vehicle's state is taken from it. Counted
-        (``mavlink.other_component``); the first of each component is refused with its
-        reason on diagnostics, and the component shown in ``service/state``
-        (``other_components``); a component whose heartbeat says it is an autopilot's, once
-        more, with the ``autopilot_component`` that would make it the vehicle's
-        (``other_autopilots``)."""
-        self.counters["mavlink.other_component"] += 1
-        comp, ours = msg.get_srcComponent(), self.config.autopilot_component
-        if comp != ours and msg.get_type() == "HEARTBEAT" and autopilot.says_autopilot(msg) \
-                and comp not in vs.other_autopilots and len(vs.other_autopilots) < MAX_OTHER_SYSTEMS:
-            # an autopilot on another component: a PX4 whose MAV_COMP_ID is not the configured
-            # one, or a second autopilot, or a companion that claims to be one: said once, with
-            # the setting that makes it the vehicle's if it is (never taken on its word)
-            vs.other_autopilots.add(comp)
-            if len(vs.other_components) < MAX_OTHER_SYSTEMS:
-                vs.other_components.add(comp)
-            self.reject("mavlink", f"vehicle {vs.vehicle}: a HEARTBEAT of an autopilot (type {msg.type}, autopilot "
-                                   f"{msg.autopilot}) on component {comp}, not autopilot_component {ours}: not taken "
-                                   f"as the vehicle's; if it is its autopilot, set autopilot_component = {comp}")
-            return
-        if comp in vs.other_components or len(vs.other_components) >= MAX_OTHER_SYSTEMS:
-            return
-        vs.other_components.add(comp)
-        if comp == ours:
-            why = (f"a HEARTBEAT of component {comp} that is no autopilot's (type {msg.type}, autopilot "
-                   f"{msg.autopilot}): not taken as the vehicle's")
-        else:
-            why = (f"{msg.get_type()} of component {comp}, not its autopilot's ({ours}): "
-                   "that component's messages are not taken as the vehicle's state")
-        self.reject("mavlink", f"vehicle {vs.vehicle}: {why}")
+    def _failsafe_heard(self, vs: VehicleState, now: float) -> None:
+        """Something of its failsafe was heard (a word, a parameter): a wait for its words is
+        judged on it (:meth:`FailsafeWatch.judge_wait`), and a vehicle judged configured."""
+        if vs.failsafe.wait is not None and self.failsafe_watch.judge_wait(vs) and vs.link == Link.CONFIGURING:
+            self._configure(vs, now)
 
     def handle_other_station(self, vehicle: int, msg: Any) -> None:
         """A message another node (not the service) sent to ``vehicle`` on its command key:
@@ -938,85 +691,6 @@ class VehicleControl:
         vs.station_heard = (msg.get_srcSystem(), self.clock())   # also while its link is lost
         self._taken_by_station(vs, f"system {msg.get_srcSystem()} sent it {what}")
 
-    def _on_mission_ack(self, vs: VehicleState, ack: MissionAck, now: float) -> None:
-        """A MISSION_ACK the vehicle sent another system, arrived at ``now`` (clock s; its
-        MISSION_REQUESTs' arrivals are kept). The ack that ends a mission upload follows the
-        vehicle's MISSION_REQUESTs to that station and is no takeover (AUTO, to fly it, shows
-        in the heartbeat). One accepted with no request before it answers either a guided
-        waypoint ("fly to here": MISSION_ITEM_INT current = 2, as MAVProxy, Mission Planner
-        and QGroundControl send it over their own link), a takeover, or a clear of the plan
-        (MISSION_CLEAR_ALL, MAVProxy's ``wp clear``; a MISSION_COUNT of 0), which changes
-        nothing the vehicle does in GUIDED. While it reports its destination (GUIDED, a report
-        within ``heartbeat_timeout`` s) the next report tells them apart: no target is sent
-        until it comes (the report gate), an operator's destination is a takeover, the
-        service's own a clear (:meth:`_on_reported_target`); no report in time is a takeover
-        (:meth:`_report_gate_open`). Without reports to tell, it is a takeover at once: where
-        it is not known, the human wins."""
-        if not ack.for_other_than(self.config.system_id) or not ack.accepted \
-                or ack.mission_type != M.MAV_MISSION_TYPE_MISSION:
-            return
-        self.counters["mavlink.mission_ack_for_other"] += 1
-        asked = vs.mission_requests.pop(ack.target_system, None)
-        if asked is not None and now - asked <= self.config.heartbeat_timeout:
-            return
-        vs.station_heard = (ack.target_system, now)   # a guided waypoint, or a clear: a station at it
-        if self.config.target_reports and self._watching(vs) and vs.mode == GUIDED and vs.own_targets \
-                and vs.report_wall is not None and now - vs.report_wall <= self.config.heartbeat_timeout:
-            vs.ack_unexplained = (ack.target_system, now)
-            vs.report_gate = max(vs.report_gate or -math.inf, now + self.config.heartbeat_timeout)
-            self.counters["vehicle.mission_ack_unexplained"] += 1
-            return
-        self._taken_by_station(vs, f"system {ack.target_system} gave it a guided waypoint (MISSION_ACK accepted)")
-
-    def _on_reported_target(self, vs: VehicleState, rt: ReportedTarget, now: float, arrived: float) -> None:
-        """The destination the vehicle reports in GUIDED (ArduPilot Rover streams
-        POSITION_TARGET_GLOBAL_INT in its extended-status group): one the service did not
-        send is an operator's "fly to here" over a link the service does not hear
-        (SET_POSITION_TARGET_*, DO_REPOSITION, a guided waypoint), a takeover. The service's
-        own targets are expected (:meth:`VehicleState.reports_own_target`): re-sends, the
-        previous one until the next is taken, and before a report has shown one of them
-        (at the start, after a resume) whatever the vehicle had, for ``heartbeat_timeout`` s
-        after the first was sent. Judged only while the service drives it in GUIDED and has
-        sent it a target; a geodetic report waits for the vehicle's EKF origin. ``arrived``: clock s
-        the report arrived (:attr:`VehicleState.report_wall`)."""
-        if not self.config.target_reports:
-            return
-        vs.report_wall = arrived
-        if not self._watching(vs) or vs.mode != GUIDED or not vs.own_targets:
-            return
-        if rt.geodetic:
-            if vs.origin is None:
-                self.counters["vehicle.target_report_unplaced"] += 1
-                return
-            x, y = geodetic_to_local(rt.a, rt.b, vs.origin[0], vs.origin[1])
-        else:
-            x, y = rt.a, rt.b
-        if not (math.isfinite(x) and math.isfinite(y)):
-            self.reject("mavlink", f"vehicle {vs.vehicle} reported a target that is not finite", publish=False)
-            return
-        if vs.ack_unexplained is not None:   # the first report since a MISSION_ACK no request explains
-            station, vs.ack_unexplained = vs.ack_unexplained[0], None
-            if not vs.reports_own_target(x, y):
-                self._taken_by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted): it "
-                                           f"reports a guided target ({x:.2f}, {y:.2f}) m the service did not send")
-                return
-            # its destination is still the service's: the ack was a clear of its plan (or an
-            # upload of no items), the operator's to make; the vehicle stays the service's
-            self.counters["vehicle.mission_ack_no_waypoint"] += 1
-            log.info("vehicle %d: system %d changed its mission (MISSION_ACK accepted), its destination is still the "
-                     "service's: no takeover", vs.vehicle, station)
-        if vs.reports_own_target(x, y):
-            if vs.report_gate is not None:   # its destination is the service's: targets may go again
-                vs.report_gate = None
-                self._retry_withheld(vs, now)
-            return
-        if not vs.target_shown and self._waited(vs.own_target_wall, now) <= self.config.heartbeat_timeout:
-            self.counters["vehicle.target_report_before_own"] += 1
-            return   # the service's first target may not have reached it yet
-        ox, oy = vs.own_targets[-1]
-        self._taken_by_station(vs, f"it reports a guided target ({x:.2f}, {y:.2f}) m the service did not send "
-                                   f"(its own: ({ox:.2f}, {oy:.2f}) m)")
-
     def _taken_by_station(self, vs: VehicleState, reason: str) -> None:
         """Another ground station drove ``vs``: paused by its operator, if the service drives it."""
         if not self._watching(vs):
@@ -1025,209 +699,49 @@ class VehicleControl:
         if vs.link == Link.READY:   # no arrival timeouts or re-sends while it is someone else's
             vs.link = Link.CONFIGURING
 
-    def _on_origin(self, vs: VehicleState, o: GlobalOrigin) -> None:
-        """GPS_GLOBAL_ORIGIN: the geodetic point of the vehicle's LOCAL_NED origin. The first
-        accepted one is the world frame's (:attr:`world_frame_origin`, latched: the
-        estimator's frame does not move after it; journaled as an ``origin`` event, which a
-        restart restores, and the estimate published again through it); one from a rebooted
-        vehicle (its new EKF origin belongs to no frame the estimator has) and (0, 0) (no
-        origin) are ignored and counted; any other far from the latched (or restored) one is
-        warned about and counted."""
-        if not is_geodetic_point(o.lat, o.lon, o.alt):
-            self.reject("mavlink", f"vehicle {vs.vehicle} GPS_GLOBAL_ORIGIN ({o.lat}, {o.lon}, {o.alt}) out of range",
-                        publish=False)
-            return
-        if vs.link == Link.REBOOTED:
-            self.counters["vehicle.origin_after_reboot"] += 1
-            return
-        if o.lat == 0.0 and o.lon == 0.0:
-            # ArduPilot sends none before its EKF has an origin; zeros are an autopilot's "none"
-            self.counters["vehicle.origin_zero"] += 1
-            log.warning("vehicle %d GPS_GLOBAL_ORIGIN at (0, 0): taken as no origin", vs.vehicle)
-            return
-        origin = (o.lat, o.lon, o.alt)
-        if origin == vs.origin:
-            return
-        log.info("vehicle %d EKF origin: %.7f, %.7f, %.1f m", vs.vehicle, *origin)
-        world = self.world_frame_origin
-        if world is None:
-            # journaled before it is taken: a restart restores the frame's origin with the poses in it
-            self.journal.append("origin", {"origin": list(origin), "vehicle": vs.vehicle}, vehicle=vs.vehicle)
-            vs.origin = origin
-            self.world_frame_origin, self.world_origin_from = origin, vs.vehicle
-            # the estimate already out (a restart's restored one, or one before any origin) maps through it now,
-            # not at the next step, which a completed, paused or stopped mission never takes
-            self.publish_estimate()
-            return
-        vs.origin = origin
-        apart = math.hypot(*geodetic_to_local(o.lat, o.lon, world[0], world[1]))
-        if apart > ORIGINS_AGREE_M:
-            # each LOCAL_POSITION_NED (and each target sent back) is about its own vehicle's
-            # origin: the estimator's one world frame would mix them
-            self.counters["vehicle.origin_mismatch"] += 1
-            log.warning("vehicle %d has its EKF origin %.2f m from the world frame's (vehicle %d's%s, kept): their "
-                        "local frames differ and the estimate mixes them; give every vehicle the same origin "
-                        "(SET_GPS_GLOBAL_ORIGIN before its EKF sets one)", vs.vehicle, apart, self.world_origin_from,
-                        ", from the journal" if self.world_origin_restored else "")
+    def _may_ask(self, vs: VehicleState, failsafe_read: bool = False) -> bool:
+        """A request that changes nothing on the vehicle (for its origin, a telemetry rate, a
+        read of its failsafe's parameters) may go to ``vs``: its link is configuring, ready
+        or connected and it is the service's (never one an operator took over); and, but for
+        a failsafe read (``failsafe_read``: the parameters decide whose it is), its clock was
+        seen to go on and it is not one that may be its operator's
+        (:attr:`FailsafeFacts.wait`). Never a rebooted one."""
+        if vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) or vs.control != Control.SERVICE:
+            return False
+        return failsafe_read or (vs.failsafe.wait is None and vs.clock_checked)
 
     def ask_origins(self, now: float) -> None:
-        """Request GPS_GLOBAL_ORIGIN (MAV_CMD_REQUEST_MESSAGE 49) of each vehicle heard for
-        ``command_retry`` s without it, at most ORIGIN_REQUESTS times (the announcement at
-        its boot may have gone before the service listened). In any mission state (idle
-        before a start too: a view maps through the origin before the first plan): the
-        request only asks the vehicle to send a message, it changes nothing on it. Only of
-        a vehicle whose link is configuring, ready or connected and whose clock was seen to go on;
-        never of one an operator took over or that may be its operator's (:attr:`VehicleState.failsafe_wait`),
-        nor of a rebooted one (its new origin would be
-        ignored, :meth:`_on_origin`). Its COMMAND_ACK is told from a ground station's by
-        ``origin_asked``."""
+        """Request each vehicle's GPS_GLOBAL_ORIGIN (:meth:`OriginWatch.ask`) that the service
+        may ask (:meth:`_may_ask`; a rebooted one's new origin would be ignored). In any mission
+        state (idle before a start too: a view maps through the origin before the first plan):
+        the request only asks the vehicle to send a message, it changes nothing on it."""
         for vs in self.vehicles.values():
-            if vs.origin is not None or vs.origin_wall is None or vs.origin_requests >= ORIGIN_REQUESTS \
-                    or vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE or vs.failsafe_wait is not None \
-                    or not vs.clock_checked \
-                    or now - vs.origin_wall < self.config.command_retry:
-                continue
-            vs.origin_wall, vs.origin_requests, vs.origin_asked = now, vs.origin_requests + 1, True
-            self.counters["command.request_origin"] += 1
-            self._send_command(vs, RequestMessage(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN))
+            if self._may_ask(vs):
+                self.origin_watch.ask(vs, now)
 
     def ask_failsafe_params(self, now: float) -> None:
         """With ``auto_resume_after_own_failsafe``, read each vehicle's failsafe parameters
-        (autopilot.GCS_SYSID_PARAMS, FS_ACTION) with PARAM_REQUEST_READ, those not known yet,
-        ``command_retry`` s apart, at most PARAM_READS times (:meth:`VehicleState.failsafe_setup`
-        judges them; unknown, the human wins). A read changes nothing on the vehicle; it goes
+        (:meth:`FailsafeWatch.ask_params`). A read changes nothing on the vehicle; it goes
         only to one whose link is configuring, ready or connected and that is the service's
         (also while its failsafe's words are awaited: they decide whose it is), never to one
         an operator took over."""
         if not self.config.auto_resume_after_own_failsafe:
             return
         for vs in self.vehicles.values():
-            if (vs.failsafe_station is not None and vs.failsafe_action is not None) or vs.param_reads >= PARAM_READS \
-                    or vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE \
-                    or (vs.param_read_wall is not None and now - vs.param_read_wall < self.config.command_retry):
-                continue
-            vs.param_read_wall, vs.param_reads = now, vs.param_reads + 1
-            # the newer name only once the older went unanswered (a vehicle answers the one it has)
-            station = autopilot.GCS_SYSID_PARAMS[:1 if vs.param_reads == 1 else 2]
-            names = (station if vs.failsafe_station is None else ()) + (("FS_ACTION",) if vs.failsafe_action is None else ())
-            for name in names:
-                self.counters["command.param_read"] += 1
-                self._send_command(vs, autopilot.ParamRead(name))
-            if vs.param_reads == PARAM_READS:
-                self.counters["vehicle.param_reads_exhausted"] += 1
-
-    def _on_param_value(self, vs: VehicleState, pv: autopilot.ParamValue) -> None:
-        """A PARAM_VALUE of its autopilot: the failsafe's station or action, whoever asked; a
-        value that cannot be one (not an integer in range) is refused, counted, and changes nothing."""
-        if pv.name not in autopilot.GCS_SYSID_PARAMS and pv.name != "FS_ACTION":
-            return
-        lo, hi = (1, 255) if pv.name != "FS_ACTION" else (0, 255)
-        if not (math.isfinite(pv.value) and pv.value == int(pv.value) and lo <= pv.value <= hi):
-            self.reject("mavlink", f"vehicle {vs.vehicle} PARAM_VALUE {pv.name} {pv.value!r} is no value of it",
-                        publish=False)
-            return
-        self.counters["vehicle.failsafe_param"] += 1
-        if pv.name == "FS_ACTION":
-            vs.failsafe_action = int(pv.value)
-        else:
-            vs.failsafe_station = int(pv.value)
+            if self._may_ask(vs, failsafe_read=True):
+                self.failsafe_watch.ask_params(vs, now)
 
     def ask_telemetry_rates(self, now: float) -> None:
-        """Ask each vehicle for the telemetry the service reads (RATE_MESSAGES: its
-        LOCAL_POSITION_NED and ATTITUDE) at ``telemetry_rate_hz`` with
-        MAV_CMD_SET_MESSAGE_INTERVAL, each once it has sent RATE_SAMPLES of it, and only if
-        it sends it slower than that (RATE_SLACK): a rate a ground station on the link asked
-        for is never lowered, and one a station set back later is not fought over. Of a
-        vehicle whose link is configuring, ready or connected, whose clock was seen to go on,
-        and that is the service's (never of one an operator took over, nor while it may be its
-        operator's: :attr:`VehicleState.failsafe_wait`).
-
-        One request is in flight at a time: a COMMAND_ACK says which command it answers but
-        not which message, so an answer is the in-flight request's (:meth:`_on_rate_ack`),
-        and the next request goes ``command_retry`` s after it (a late answer to a re-sent
-        request then finds none in flight and is only counted). The vehicle's own samples
-        are the confirmation: a message seen at the rate since its request is settled without
-        its answer (a lost ack). Without either, the request goes again every
-        ``command_retry`` s, at most RATE_REQUESTS times. After a silence of the vehicle (a
-        boot: every message of it, not one heartbeat lost beside its telemetry,
-        :meth:`VehicleState.rates_afresh`) every rate is measured and asked again."""
-        rate = self.config.telemetry_rate_hz
-        if rate <= 0:
+        """Ask each vehicle for the telemetry the service reads at ``telemetry_rate_hz``
+        (:meth:`TelemetryRates.ask`): of a vehicle whose link is configuring, ready or
+        connected, whose clock was seen to go on, and that is the service's (never of one an
+        operator took over, nor while it may be its operator's:
+        :attr:`FailsafeFacts.wait`)."""
+        if self.config.telemetry_rate_hz <= 0:
             return
-        interval = 1.0 / rate
         for vs in self.vehicles.values():
-            if vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) \
-                    or vs.control != Control.SERVICE or vs.failsafe_wait is not None or not vs.clock_checked \
-                    or now - vs.rate_wall < self.config.command_retry:
-                continue
-            m = vs.rate_pending
-            if m is not None:
-                every = vs.sent_every(m, vs.rate_since.get(m, -math.inf))
-                if every is not None and every <= interval * RATE_SLACK:
-                    # at the rate since it was asked: the answer was lost on the way
-                    vs.rate_settled.add(m)
-                    vs.rate_pending, vs.rate_requests, vs.rate_wall = None, 0, now
-                    self.counters["vehicle.message_interval_seen"] += 1
-                    continue
-                if vs.rate_requests >= RATE_REQUESTS:   # no answer: asked enough (no retry storm)
-                    vs.rate_settled.add(m)
-                    vs.rate_pending, vs.rate_requests, vs.rate_wall = None, 0, now
-                    self.counters["vehicle.message_interval_unanswered"] += 1
-                    self.reject("mavlink", f"vehicle {vs.vehicle} did not answer SET_MESSAGE_INTERVAL of "
-                                           f"{M.mavlink_map[m].msgname} ({RATE_REQUESTS} times): it stays at its "
-                                           "own rate")
-                    continue
-            else:
-                for candidate in RATE_MESSAGES:
-                    every = None if candidate in vs.rate_settled \
-                        else vs.sent_every(candidate, vs.rate_since.get(candidate, -math.inf))
-                    if every is None:   # settled, or its rate not known yet (none sent: none read)
-                        continue
-                    if every <= interval * RATE_SLACK:
-                        vs.rate_settled.add(candidate)
-                        self.counters["vehicle.telemetry_rate_met"] += 1
-                    elif m is None:
-                        m = candidate
-                if m is None:
-                    continue
-                # what it sends after this request tells whether it took it
-                vs.rate_pending, vs.rate_requests, vs.rate_since[m] = m, 0, vs.newest_of(m)
-            vs.rate_requests, vs.rate_wall = vs.rate_requests + 1, now
-            self.counters["command.set_message_interval"] += 1
-            self._send_command(vs, MessageInterval(m, int(round(interval * 1e6))))
-
-    def _on_rate_ack(self, vs: VehicleState, ack: CommandAck, now: float) -> None:
-        """A COMMAND_ACK of SET_MESSAGE_INTERVAL from the vehicle to the service: the answer
-        to the request in flight (:meth:`ask_telemetry_rates`), if there is one; else a late
-        answer to a request already settled (re-sent, or seen at its rate), counted
-        (``vehicle.message_interval_ack_unmatched``) and nothing more. Counted by its result
-        (``vehicle.message_interval_accepted``, ``_unsupported``, ``_denied``, ...); any but
-        ACCEPTED refused on diagnostics with the message's name. UNSUPPORTED (ArduPilot
-        before 4.0 has no such command) falls back to REQUEST_DATA_STREAM of the message's
-        group, once. Asked again only after a silence of the vehicle (its boot resets it)."""
-        msg_id = vs.rate_pending
-        if msg_id is None:
-            self.counters["vehicle.message_interval_ack_unmatched"] += 1
-            return
-        vs.rate_settled.add(msg_id)
-        vs.rate_pending, vs.rate_requests, vs.rate_wall = None, 0, now
-        result = M.enums["MAV_RESULT"][ack.result].name.removeprefix("MAV_RESULT_") \
-            if ack.result in M.enums["MAV_RESULT"] else str(ack.result)
-        self.counters[f"vehicle.message_interval_{result.lower()}"] += 1
-        if ack.accepted:
-            return
-        name = M.mavlink_map[msg_id].msgname
-        rate = self.config.telemetry_rate_hz
-        if ack.result == M.MAV_RESULT_UNSUPPORTED:
-            self.counters["command.request_data_stream"] += 1
-            self._send_command(vs, DataStream(RATE_MESSAGES[msg_id], math.ceil(rate)))
-            fallback = f"asked with REQUEST_DATA_STREAM (group {RATE_MESSAGES[msg_id]}) instead"
-        else:
-            fallback = "its telemetry stays at its own rate"
-        self.reject("mavlink", f"vehicle {vs.vehicle} refused SET_MESSAGE_INTERVAL of {name} at {rate:g} Hz: "
-                               f"{result}; {fallback}")
+            if self._may_ask(vs):
+                self.telemetry_rates.ask(vs, now)
 
     def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float, arrived: float) -> None:
         """The autopilot's heartbeat, taken at ``now``, that arrived at ``arrived`` (clock s)."""
@@ -1242,15 +756,11 @@ class VehicleControl:
         # can be its first (not one that came in its steady rhythm while the worker was stuck)
         silent = vs.hb_heard is None or arrived - vs.hb_heard > BOOT_SILENCE
         quiet, vs.quiet_longest = vs.quiet_longest, 0.0
-        if silent and vs.hb_heard is not None and quiet > BOOT_SILENCE \
-                and (vs.rate_settled or vs.rate_pending is not None):
-            # maybe its boot (all of it silent, not a heartbeat lost beside its telemetry): a
-            # rebooted ArduPilot is at its SRn_ rates again
-            vs.rates_afresh()
-            self.counters["vehicle.telemetry_rate_recheck"] += 1
-        vs.hb_wall, vs.hb_heard = now, arrived
-        if vs.origin_wall is None:
-            vs.origin_wall = now
+        if silent and vs.hb_heard is not None and quiet > BOOT_SILENCE:
+            # maybe its boot (all of it silent, not a heartbeat lost beside its telemetry)
+            self.telemetry_rates.after_silence(vs)
+        heard_before, vs.hb_wall, vs.hb_heard = vs.hb_heard, now, arrived
+        self.origin_watch.heard(vs, now)
         # the first heartbeat after a restart of ours is judged against what the journal says
         # the service left the vehicle in, as one after a lost link against the last one heard
         restored = vs.mode is None and vs.left_as is not None
@@ -1258,11 +768,11 @@ class VehicleControl:
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed
-        if vs.report_gate is not None and not guided:
+        if vs.reports.gate is not None and not guided:
             # out of GUIDED/armed, the wait for its reported destination has nothing left to
             # tell: the next GUIDED is judged by its mode change (the service's own or an
             # operator's), and Rover enters GUIDED with no destination to report
-            vs.report_gate, vs.ack_unexplained = None, None
+            vs.reports.stop_waiting()
         # the change the service commanded itself (a stop's HOLD, a hold for bearings): only
         # the part it commanded (a HOLD is its own, a disarm with it is not)
         own_mode, own_disarm = False, False
@@ -1297,13 +807,9 @@ class VehicleControl:
             vs.link = Link.CONFIGURING
             if back or restored:   # the service's link to it was down: lost, or the service was
                 vs.back_wall, vs.back_after_restart = arrived, restored
-                if self.config.target_reports and vs.own_targets and guided and vs.control == Control.SERVICE:
+                if guided and vs.control == Control.SERVICE:
                     # its destination may be an operator's now: seen before any target is sent
-                    vs.report_gate = arrived + self.config.heartbeat_timeout
-                    vs.gate_expects_report = vs.report_wall is not None
-                    self.counters["vehicle.target_report_awaited"] += 1
-                    if vs.origin is None:   # a geodetic report is placed through its EKF origin: ask now
-                        vs.origin_wall = now - self.config.command_retry
+                    self.destination_watch.await_report(vs, arrived, now)
             elif vs.armed and vs.mode not in (GUIDED, autopilot.Mode.INITIALISING):
                 # armed in a pilot's mode when first heard, and not by the service (the
                 # journal shows it left it no such state): its operator's. Armed in GUIDED,
@@ -1323,40 +829,24 @@ class VehicleControl:
             # Seen just after the link came back, or on the service's restart (heartbeats of
             # the outage arrive first), a failsafe's mode, still armed, is most likely the
             # vehicle's failsafe for the service's own lost link (FAILSAFE_MODES); a disarm or
-            # a pilot's mode never is. "Just after" is between the two heartbeats' arrivals: a
-            # worker that stalled, then took what queued meanwhile, does not bring a later
-            # mode change (an operator's HOLD) into the window; once its failsafe was taken back the
-            # window is spent: Rover's GCS failsafe, cleared, does not come again while the service's
-            # heartbeat reaches it, so a failsafe's mode after that is a new change (a pilot's RC switch)
-            back = vs.back_wall is not None and vs.failsafe_taken != vs.back_wall \
-                and arrived - vs.back_wall <= 2.0 * self.config.heartbeat_timeout
+            # a pilot's mode never is (FailsafeWatch.window_open) ...
+            back = self.failsafe_watch.window_open(vs, arrived)
             # ... and only when the vehicle's own words say it was its GCS failsafe and no other
-            # station was heard driving it (VehicleState.failsafe_evidence): a station's HOLD made
+            # station was heard driving it (failsafe_watch.failsafe_evidence): a station's HOLD made
             # while the service heard nothing looks the same on the wire
-            auto = back and vs.armed and vs.mode in FAILSAFE_MODES and self.config.auto_resume_after_own_failsafe
-            said, why_not = self._failsafe_evidence(vs) if auto else (None, "")
-            if auto and said:
-                vs.failsafe_taken = vs.back_wall
+            auto, said, why_not = self.failsafe_watch.judge_return(vs, back)
             if not (auto and said):
                 where = ("" if not back else " while the service was down" if vs.back_after_restart
                          else " while its link was lost")
                 # into GUIDED from another mode (a ground station's "guided") is no leaving of it
                 entered = vs.mode == GUIDED and before is not None and before[0] != GUIDED
                 reason = (f"{'entered GUIDED' if entered else 'left GUIDED/armed'} (mode {vs.mode}, armed "
-                          f"{vs.armed}) without a command of the service" + where)
-                if auto and said is None and vs.failsafe_wait is None:
-                    # Rover says "GCS Failsafe Cleared" once the service's heartbeat reaches it
-                    # again (its "GCS Failsafe" went out while the link was down): nothing is
-                    # sent until it comes, or heartbeat_timeout s of arrivals pass without it
-                    vs.failsafe_wait = (reason + NOT_RESUMED,
-                                        arrived + self.config.heartbeat_timeout)
-                    self.counters["vehicle.failsafe_words_awaited"] += 1
-                    log.info("vehicle %d in %s, armed, as its link came back: nothing sent until it says it was its "
-                             "GCS failsafe (at most %g s)", vehicle, autopilot.mode_name(vs.mode),
-                             self.config.heartbeat_timeout)
+                          f"{vs.armed}) without a command of the service" + where
+                          + ("" if back else self.failsafe_watch.note(vs, heard_before, arrived)))
+                if auto and said is None and vs.failsafe.wait is None:
+                    self.failsafe_watch.await_words(vs, reason, arrived)   # nothing sent until they come
                 elif auto:
-                    why_not = why_not or "its mode changed again before it said a word of a GCS failsafe"
-                    self._operator_takeover(vs, reason + NOT_RESUMED + why_not)
+                    self._operator_takeover(vs, reason + NOT_RESUMED + (why_not or CHANGED_BEFORE_WORDS))
                 elif not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times) and (
                         silent or vs.back_since is not None):
                     # what an autopilot's first heartbeat after its boot looks like (disarmed, its
@@ -1529,7 +1019,11 @@ class VehicleControl:
             o is vs or o.phase == Phase.OUT for o in self.vehicles.values())
 
         def out() -> None:
-            log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s", vs.vehicle, t, newest)
+            # the one line an operator reads of it: what it means and what to do, which a
+            # pause's line said just before (its boot's heartbeat) would otherwise contradict
+            log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s; out of the mission%s, never "
+                        "commanded again (a resume is refused): start serve on a new --journal to drive it",
+                        vs.vehicle, t, newest, " (every vehicle rebooted: the mission stopped)" if stops else "")
             self.counters["vehicle.rebooted"] += 1
             vs.phase, vs.journaled_link = Phase.OUT, "rebooted"
             vs.link, vs.target, vs.arrival_time = Link.REBOOTED, None, None
@@ -1552,7 +1046,7 @@ class VehicleControl:
     def _configure(self, vs: VehicleState, now: float) -> None:
         """Toward GUIDED and armed: observe, and command only a vehicle the service
         controls while the mission runs (a ground station's choice stands otherwise)."""
-        if vs.failsafe_wait is not None and not self._judge_failsafe_wait(vs):
+        if vs.failsafe.wait is not None and not self.failsafe_watch.judge_wait(vs):
             return   # the vehicle's words of its failsafe may still come
         if not vs.clock_checked or self.input_behind or vs.catching_up:
             return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up (also on its frames)
@@ -1585,77 +1079,14 @@ class VehicleControl:
             self.counters["command.arm"] += 1
             self._send_command(vs, Arm(True))
 
-    def _failsafe_evidence(self, vs: VehicleState) -> tuple[bool | None, str]:
-        """:meth:`VehicleState.failsafe_evidence` with the service's id and its reads left."""
-        return vs.failsafe_evidence(self.config.heartbeat_timeout, self.config.system_id, vs.param_reads < PARAM_READS)
-
-    def _judge_failsafe_wait(self, vs: VehicleState) -> bool:
-        """Judge a failsafe's mode awaiting the vehicle's words (:attr:`VehicleState.failsafe_wait`)
-        on what has been heard (:meth:`VehicleState.failsafe_evidence`): its GCS failsafe said
-        in time, the service's again (configured as after any outage); a station heard, another
-        failsafe named, or an input of the vehicle taken that arrived after the wait's end with
-        no word: its operator's. True once judged (then configure it); False while it still waits."""
-        reason, due = vs.failsafe_wait
-        said, why_not = self._failsafe_evidence(vs)
-        if said and vs.gcs_failsafe_said <= due:
-            vs.failsafe_wait, vs.failsafe_taken = None, vs.back_wall
-            self.counters["vehicle.own_failsafe_said"] += 1
-            log.info("vehicle %d said its GCS failsafe for the service's lost link: taken back "
-                     "(auto_resume_after_own_failsafe)", vs.vehicle)
-            return True
-        if said is None and vs.arrived_last <= due:
-            return False
-        vs.failsafe_wait = None
-        if said is not False:
-            self.counters["vehicle.failsafe_unsaid"] += 1
-        self._operator_takeover(vs, reason + (why_not or NO_FAILSAFE_WORDS))
-        return True
-
     def end_failsafe_wait(self, vs: VehicleState, now: float, reason: str) -> None:
         """The operator hands ``vs`` to the service while its failsafe's words are awaited
-        (:attr:`VehicleState.failsafe_wait`; a resume naming it): the wait ends as if they had
+        (:attr:`FailsafeFacts.wait`; a resume naming it): the wait ends as if they had
         come (nothing is left to judge), counted, and the vehicle is configured (GUIDED, armed)."""
-        vs.failsafe_wait, vs.failsafe_taken = None, vs.back_wall
-        self.counters["vehicle.failsafe_wait_resumed"] += 1
-        log.info("vehicle %d: %s while the words of its failsafe were awaited: the service's, configured again",
-                 vs.vehicle, reason)
+        self.failsafe_watch.end_wait(vs, reason)
         vs.last_command_wall, vs.configure_commands = -math.inf, 0
         if vs.link == Link.CONFIGURING:
             self._configure(vs, now)
-
-    def _report_gate_open(self, vs: VehicleState, now: float) -> bool:
-        """No wait for the vehicle's reported destination (:attr:`VehicleState.report_gate`)
-        holds its targets back: none was set, or its time ran out without the report (then
-        it is cleared and counted, and targets go as before it). Its time runs on the
-        arrivals: it is out once an input of the vehicle that arrived after it was taken, so
-        a worker that stalled does not end it before it took a report that came in time.
-        False also when no report at all came from a vehicle that reported one before the
-        outage: then it is its operator's (``vehicle.destination_cleared``)."""
-        if vs.report_gate is None:
-            return True
-        if vs.arrived_last < vs.report_gate:
-            return False
-        vs.report_gate = None
-        if vs.ack_unexplained is not None:
-            # a MISSION_ACK no request explains, and no report since to tell a guided waypoint
-            # from a clear of the plan: the human wins
-            station, vs.ack_unexplained, vs.resume_pending = vs.ack_unexplained[0], None, False
-            self._taken_by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted; no "
-                                       "destination reported since to tell it from a clear of its plan)")
-            return False
-        if vs.gate_expects_report and (vs.report_wall is None or vs.back_wall is None
-                                       or vs.report_wall < vs.back_wall):
-            # no report at all from a vehicle that reported its destination before the outage:
-            # Rover enters GUIDED stopped, with no destination to report, so its GUIDED was
-            # entered again while the service did not hear it (a ground station's MANUAL, then
-            # GUIDED): its operator's, as that mode change would have been
-            self.counters["vehicle.destination_cleared"] += 1
-            vs.resume_pending = False
-            self._taken_by_station(vs, "it reports no destination since its link came back, having reported one "
-                                       "before: its GUIDED was entered again (a mode change) while its link was lost")
-            return False
-        self.counters["vehicle.no_target_report"] += 1   # none came (its SRn_EXT_STAT 0, or no origin)
-        return True
 
     def _retry_withheld(self, vs: VehicleState, now: float) -> None:
         """The one re-try of what :meth:`_resume_vehicle` left for later
@@ -1784,7 +1215,7 @@ class VehicleControl:
         # is the service's to act on), nor its words (its failsafe's or a human's)
         held = [vs for vs in self.vehicles.values()
                 if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING)
-                and vs.boot_like is None and vs.failsafe_wait is None]
+                and vs.boot_like is None and vs.failsafe.wait is None]
         why = f"on_complete {action}: {reason}"
         if held:   # one transaction for them all, before any is sent
             self.journal.append_many([("control", vs.vehicle, self._own_fact(vs, cmd, why)) for vs in held])
@@ -1883,12 +1314,14 @@ class VehicleControl:
         sample now)."""
         if vs.control == Control.OPERATOR:
             # an operator's: nothing to wait for
-            vs.report_gate, vs.ack_unexplained, vs.failsafe_wait = None, None, None
+            vs.reports.stop_waiting()
+            vs.failsafe.wait = None
             return
         since = vs.newest_time if since is None else since
         self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason,
                                         **vs.takeover_fact(since)}, vehicle=vs.vehicle)
-        vs.report_gate, vs.ack_unexplained, vs.failsafe_wait = None, None, None
+        vs.reports.stop_waiting()
+        vs.failsafe.wait = None
         vs.taken_over(reason, since)
         vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
         self.counters["vehicle.paused_by_operator"] += 1
@@ -1906,8 +1339,8 @@ class VehicleControl:
         log.warning("vehicle %d handed back to the service (%s): GUIDED and armed again, then planned from where "
                     "it is", vs.vehicle, reason)
         vs.handed_back()
-        vs.forget_targets()   # the operator's destination stands until the service's next target
-        vs.report_gate, vs.ack_unexplained = None, None   # a human handed it back: no wait from before overrules that
+        vs.reports.forget()   # the operator's destination stands until the service's next target
+        vs.reports.stop_waiting()   # a human handed it back: no wait from before overrules that
         self.counters["vehicle.resumed"] += 1
         self._count_blind_afresh(vs, reason)
         if vs.link == Link.READY:
@@ -1919,16 +1352,16 @@ class VehicleControl:
     def _send_target(self, vs: VehicleState, now: float, resend: bool = False) -> None:
         if vs.link != Link.READY or vs.control != Control.SERVICE or self.mission != Mission.RUNNING:
             return
-        if not self._report_gate_open(vs, now):
-            if vs.report_gate is not None:
-                # after an outage: its reported destination first (:meth:`_on_reported_target`)
+        if not self.destination_watch.gate_open(vs, now):
+            if vs.reports.gate is not None:
+                # after an outage: its reported destination first (:meth:`DestinationWatch.on_reported_target`)
                 vs.resume_pending = True   # :meth:`_retry_withheld`
             return
         x, y = vs.target
         vs.target_wall, vs.resume_pending = now, False   # nothing left for later (_retry_withheld)
         self.counters["command.target_resent" if resend else "command.target"] += 1
         stamp = int(1000 * (vs.telemetry_time if vs.telemetry else 0.0))
-        vs.expect_target(x, y, now)
+        vs.reports.expect(x, y, now)
         # encode(GoTo(x, y, stamp))
         self.out.send(vs.vehicle, autopilot.position_target(vs.vehicle, x, y, stamp, self.config.autopilot_component))
         self.out.commands_sent()

@@ -121,7 +121,7 @@ def test_mavproxys_wp_clear_beside_a_guided_mission_is_no_takeover(tmp_path):
             assert wait_until(lambda: sitl.rover.mission.present(), 10)
             # the clear is told from a guided waypoint by the rover's reported destination: first
             # the service has heard one (on a loaded machine none may have come yet after two steps)
-            assert wait_until(lambda: vs.report_wall is not None and svc.core.clock() - vs.report_wall < 1.0, 20)
+            assert wait_until(lambda: vs.reports.last is not None and svc.core.clock() - vs.reports.last < 1.0, 20)
             acks = svc.core.counters["mavlink.mission_ack_for_other"]
             _say(proc, "wp clear")
             assert wait_until(lambda: not sitl.rover.mission.items, 10), "\n".join(out.lines[-20:])
@@ -301,17 +301,17 @@ def test_a_plans_speed_is_its_own_rtl_drives_at_rtl_speed_and_a_mode_change_rese
             return gcs.mission_item_int_encode(1, 1, seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command, 0, 1, *params,
                                                round(at[0] * 1e7), round(at[1] * 1e7), 0.0, M.MAV_MISSION_TYPE_MISSION)
 
-        plan = [item(0, M.MAV_CMD_NAV_WAYPOINT, at=wp), item(1, M.MAV_CMD_DO_CHANGE_SPEED, (1, 0.3 * cruise, -1, 0)),
+        plan = [item(0, M.MAV_CMD_NAV_WAYPOINT, at=wp), item(1, M.MAV_CMD_DO_CHANGE_SPEED, (1, 0.6 * cruise, -1, 0)),
                 item(2, M.MAV_CMD_NAV_WAYPOINT, at=wp), item(3, M.MAV_CMD_NAV_RETURN_TO_LAUNCH)]
         _give(rover, gcs, gcs.mission_count_encode(1, 1, len(plan), M.MAV_MISSION_TYPE_MISSION), 1.0)
         for k, msg in enumerate(plan):
             _give(rover, gcs, msg, 1.1 + 0.01 * k)
         assert len(rover.mission.items) == 4
         assert rover.set_mode(AUTO) and rover.arm(True)
-        assert rover.leg.duration_us == pytest.approx(1e6 * out / (0.3 * cruise), rel=0.05)   # the plan's speed
+        assert rover.leg.duration_us == pytest.approx(1e6 * out / (0.6 * cruise), rel=0.05)   # the plan's speed
         return rover
 
-    cruise = Rover(PAPER, seed=1).params["CRUISE_SPEED"]
+    cruise = Rover(PAPER, seed=1).params["CRUISE_SPEED"]   # 0.1 m/s: 0.6 of it is above Rover's least, 0.05
     out = math.dist(PAPER.start, WAYPOINTS[0])
     rover = flying()
     for _ in range(100_000):
