@@ -256,7 +256,7 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
                 polls.append(time.monotonic())
                 behind_while_silent.append(svc.behind_until() == math.inf)
                 flushes.append(1e-3 * svc.core.timings.get("flush_ms", 0.0))
-                stalls.append(time.monotonic() - svc._alive)
+                stalls.append(svc.watchdog.age())
                 return c["vehicle.heartbeat_lost"] >= 1
 
             assert wait_until(lost, 4 * (timeout + grace) + 30), "never declared lost"
@@ -270,16 +270,16 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
             # verdict (their longest in this run, or the worker's longest stall between loops: a
             # loaded machine widens the bound with them), and the ticks' and this poll's period
             gap = max(b - a for a, b in zip(polls, polls[1:]))
-            worker = max(max(flushes), max(stalls), svc.loop_gap_max)   # the worker's own, not only as polled
+            worker = max(max(flushes), max(stalls), svc.watchdog.gap_max)   # the worker's own, not only as polled
             slack = 2.0 * worker + gap + 0.5
             assert timeout < declared - heard <= timeout + grace + slack, (declared - heard, max(flushes), max(stalls),
-                                                                           svc.loop_gap_max, gap)
+                                                                           svc.watchdog.gap_max, gap)
             assert sum(behind_while_silent) > len(behind_while_silent) / 2, "the flood did not hold the service behind"
             assert svc.pushed_back > 0 and svc.dropped == 0
             # the flood ends: the heartbeats that queued behind it before the verdict do not
             # bring the link back (the vehicle is still silent), one after it does
             sensor.stdin.close()
-            assert wait_until(lambda: svc.behind_until() != math.inf and svc._queue.empty(), 120), "never caught up"
+            assert wait_until(lambda: svc.behind_until() != math.inf and svc.inputs.queue.empty(), 120), "never caught up"
             assert vs.link == "lost" and c["vehicle.heartbeat_back"] == 0, (vs.link, c["vehicle.heartbeat_back"],
                                                                             c["vehicle.heartbeat_before_lost"])
             assert c["vehicle.heartbeat_lost"] == 1
@@ -387,7 +387,7 @@ def test_state_ages_the_heartbeat_from_its_arrival_not_from_when_a_stuck_worker_
                 os.kill(pid, signal.SIGCONT)
             resumed = time.monotonic()
             arrived = svc._heard[1]
-            assert wait_until(lambda: svc._refreshed > resumed and svc._queue.empty() and vs.hb_wall >= resumed, 30)
+            assert wait_until(lambda: svc.snapshots.refreshed > resumed and svc.inputs.queue.empty() and vs.hb_wall >= resumed, 30)
             state = query_json(pair.b, keys.service_queryable("robustloc", "state"))
             took = vs.hb_wall
     finally:
@@ -436,7 +436,7 @@ def test_an_operators_manual_in_the_steady_heartbeat_taken_after_a_worker_stall_
             pid = svc.journal.writer_pid
             for _attempt in range(5):   # the stall must start within a second of the GUIDED heartbeat
                 settled = heartbeat(15, True)
-                if not wait_until(lambda: vs.hb_wall >= settled and svc._queue.empty(), 10):
+                if not wait_until(lambda: vs.hb_wall >= settled and svc.inputs.queue.empty(), 10):
                     continue   # not taken, or other input still queued (a loaded machine): again
                 os.kill(pid, signal.SIGSTOP)
                 try:
@@ -444,21 +444,21 @@ def test_an_operators_manual_in_the_steady_heartbeat_taken_after_a_worker_stall_
                     if not wait_until(lambda: vs.hb_wall >= guided, 2):
                         continue   # the worker was writing (the journal): it stuck before taking it
                     # a config change is journaled before it applies: the worker takes it, then waits on the writer
-                    asked = svc._next_query
+                    asked = svc.requests.next_id
                     pair.b.get(keys.service_queryable("robustloc", "config"), payload=b'{"candidates": 90}',
                                timeout=1.0)
-                    assert wait_until(lambda: svc._next_query > asked and not svc._queries
-                                      and time.monotonic() - svc._alive > 0.3, 10), "the worker did not stick"
+                    assert wait_until(lambda: svc.requests.next_id > asked and not svc.requests.queries
+                                      and svc.watchdog.age() > 0.3, 10), "the worker did not stick"
                     if time.monotonic() - guided > 1.2:
                         continue   # a loaded machine took too long: the next heartbeat would follow a silence
                     manual = heartbeat(0, False)   # the operator's, 1 s after the last at most
                     position()
-                    assert wait_until(lambda: time.monotonic() - max(svc._alive, guided) > 2.0, 10)
+                    assert wait_until(lambda: time.monotonic() - max(svc.watchdog.last, guided) > 2.0, 10)
                     taken = vs.hb_wall
                     break
                 finally:
                     os.kill(pid, signal.SIGCONT)
-                    assert wait_until(lambda: svc._queue.empty() and time.monotonic() - svc._alive < 0.3, 20)
+                    assert wait_until(lambda: svc.inputs.queue.empty() and svc.watchdog.age() < 0.3, 20)
             else:
                 pytest.fail("the worker never stuck within a second of a heartbeat")
             assert wait_until(lambda: vs.control == "paused-by-operator", 10), (vs.control, vs.boot_like)

@@ -27,8 +27,9 @@ from conftest import open_zenoh_pair, wait_service_reachable, wait_until, worker
 from robustloc.bridges import keys
 from robustloc.errors import REASON_CHARS
 from robustloc.service.config import ServiceConfig
-from robustloc.service.daemon import MAX_REQUESTS, URGENT_RESERVE, Service
+from robustloc.service.daemon import Service
 from robustloc.service.intake import MAX_PAYLOAD
+from robustloc.service.worker import MAX_REQUESTS, URGENT_RESERVE
 
 #: an error reply's text at most: a kept reason and the elision's note of its length
 MAX_ERROR = REASON_CHARS + 40
@@ -230,7 +231,7 @@ def test_a_flood_of_concurrent_gets_gets_one_reply_each_and_every_refusal_is_cou
             pause = client.get(keys.service_queryable("robustloc", "mission"), payload=b'{"command": "pause"}',
                                timeout=10.0)
             # the lane fills while the worker is held: the rest are answered at once with "ask again"
-            assert wait_until(lambda: len(svc._requests) >= MAX_REQUESTS - URGENT_RESERVE, 5)
+            assert wait_until(lambda: len(svc.requests) >= MAX_REQUESTS - URGENT_RESERVE, 5)
         replies = [(name, list(h)) for name, h in handlers]
         assert all(len(r) == 1 for _n, r in replies), [len(r) for _n, r in replies]
         refused = {"config": 0, "mission": 0, "health": 0}
