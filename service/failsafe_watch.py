@@ -38,11 +38,16 @@ FAILSAFE_MODES = frozenset((autopilot.Mode.HOLD, autopilot.Mode.RTL, autopilot.M
 #: Failsafe" (WARNING) as it takes its FS_ACTION, "GCS Failsafe Cleared" (INFO) once the
 #: heartbeat of its SYSID_MYGCS comes back, before any heartbeat that is not MAV_STATE_CRITICAL.
 #: The words of another failsafe ("Radio Failsafe": its RC link's; "EKF failsafe!": its EKF's,
-#: which enters HOLD) name no failsafe of the service's link (:func:`failsafe_words`)
+#: which enters HOLD; "Crash: Going to HOLD": its crash check's, CRASH_TEXTS) name no failsafe
+#: of the service's link (:func:`failsafe_words`)
 GCS_FAILSAFE_TEXTS = ("GCS Failsafe", "GCS Failsafe Cleared")
 #: Rover's words of any failsafe event: "<type> Failsafe", "<type> Failsafe Cleared"
 #: (Rover/failsafe.cpp), "EKF failsafe!", "EKF failsafe cleared" (Rover/ekf_check.cpp)
 FAILSAFE_TEXT = re.compile(r"(?P<kind>[A-Za-z][A-Za-z0-9 ]*) failsafe(!| cleared)?", re.IGNORECASE)
+#: Rover's crash check's words (Rover/crash_check.cpp, MAV_SEVERITY_EMERGENCY): "Crash: Going to
+#: HOLD" as it enters HOLD (mode reason CRASH_FAILSAFE; disarmed too with FS_CRASH_CHECK 2), a
+#: balance bot's "Crash: Disarming": a failsafe of its own, not of the service's link
+CRASH_TEXTS = ("Crash: Going to HOLD", "Crash: Disarming")
 #: what follows a takeover's reason when ``auto_resume_after_own_failsafe`` did not take the vehicle
 #: back (then why not: health's ``not_resumed``)
 NOT_RESUMED = "; not resumed (auto_resume_after_own_failsafe): "
@@ -56,12 +61,12 @@ CHANGED_BEFORE_WORDS = "its mode changed again before it said a word of a GCS fa
 def failsafe_words(text: str) -> bool | None:
     """What an autopilot's STATUSTEXT says of a failsafe event, in Rover's words
     (FAILSAFE_TEXT): True, its GCS failsafe (GCS_FAILSAFE_TEXTS); False, another failsafe
-    ("Radio Failsafe", "EKF failsafe!"); None, no failsafe event ("PreArm: Throttle below
-    failsafe", "Mode HOLD")."""
+    ("Radio Failsafe", "EKF failsafe!", its crash check's CRASH_TEXTS); None, no failsafe
+    event ("PreArm: Throttle below failsafe", "Mode HOLD")."""
     text = text.strip()
     if text in GCS_FAILSAFE_TEXTS:
         return True
-    return False if FAILSAFE_TEXT.fullmatch(text) else None
+    return False if text in CRASH_TEXTS or FAILSAFE_TEXT.fullmatch(text) else None
 
 
 def _cleared(text: str) -> bool:

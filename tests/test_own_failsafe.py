@@ -31,6 +31,8 @@ LEFT = "left GUIDED/armed (mode 4, armed True) without a command of the service 
     # (Rover/ekf_check.cpp: HOLD, one of FAILSAFE_MODES, in lower case and with a "!")
     ("Radio Failsafe", False), ("Radio Failsafe Cleared", False),
     ("EKF failsafe!", False), ("EKF failsafe cleared", False),
+    # its crash check's (Rover/crash_check.cpp): HOLD with mode reason CRASH_FAILSAFE
+    ("Crash: Going to HOLD", False), ("Crash: Disarming", False),
 ])
 def test_which_words_are_a_gcs_failsafes(text, said):
     assert failsafe_words(text.rstrip("\x00")) is said
@@ -199,6 +201,44 @@ def test_its_ekf_failsafe_said_in_the_outage_makes_the_hold_the_humans(tmp_path)
         assert vs.control_reason == LEFT + NOT_RESUMED + (
             'its own words name another failsafe ("EKF failsafe!"), not the GCS failsafe of the '
             "service's link"), vs.control_reason
+        assert GUIDED not in _set_modes(rig, n)
+    finally:
+        rig.journal.close()
+
+
+def test_a_crash_said_in_the_outage_makes_the_hold_the_humans(tmp_path):
+    """Rover's crash check says "Crash: Going to HOLD" and enters HOLD (Rover/crash_check.cpp,
+    mode reason CRASH_FAILSAFE); its GCS failsafe may say "GCS Failsafe" in the same outage.
+    The HOLD seen when the link comes back is then not surely its GCS failsafe's: the
+    human's, the reason naming the crash's words."""
+    rig = _lost(tmp_path)
+    try:
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        _say(rig, "Crash: Going to HOLD")
+        _say(rig, "GCS Failsafe")
+        _back(rig, HOLD, 1.0)
+        assert vs.control == "paused-by-operator", vs.control_reason
+        assert vs.control_reason == LEFT + NOT_RESUMED + (
+            'its own words name another failsafe ("Crash: Going to HOLD"), not the GCS failsafe of the '
+            "service's link"), vs.control_reason
+        assert GUIDED not in _set_modes(rig, n)
+    finally:
+        rig.journal.close()
+
+
+def test_a_crash_while_its_link_is_up_is_named_in_the_takeovers_note(tmp_path):
+    """The crash check's HOLD while the service's link is up: its operator's (the service
+    did not command it), the note naming what the vehicle said just before."""
+    rig = Rovers(tmp_path, vehicles=(1,), auto_resume_after_own_failsafe=True)
+    try:
+        for _ in range(4):
+            rig.step(1)
+        vs, n = rig.core.vehicles[1], len(rig.out.sent)
+        _say(rig, "Crash: Going to HOLD")
+        rig.heartbeat(1, HOLD, True)
+        assert vs.control == "paused-by-operator", vs.control_reason
+        assert vs.control_reason.endswith(
+            ': just before, it said "Crash: Going to HOLD": that failsafe\'s action, most likely'), vs.control_reason
         assert GUIDED not in _set_modes(rig, n)
     finally:
         rig.journal.close()
