@@ -680,15 +680,19 @@ class VehicleControl:
         if vs.failsafe.wait is not None and self.failsafe_watch.judge_wait(vs) and vs.link == Link.CONFIGURING:
             self._configure(vs, now)
 
-    def handle_other_station(self, vehicle: int, msg: Any) -> None:
+    def handle_other_station(self, vehicle: int, msg: Any, arrived: float | None = None) -> None:
         """A message another node (not the service) sent to ``vehicle`` on its command key:
-        one that drives it (:func:`autopilot.takeover_by`) is a ground station taking it."""
+        one that drives it (:func:`autopilot.takeover_by`) is a ground station taking it.
+        ``arrived``: clock s the transport delivered it (None: now, nothing stamped it), the
+        time base its failsafe's evidence is judged on (:func:`failsafe_evidence`), as the
+        vehicle's own frames are."""
         vs = self.vehicles.get(vehicle)
         what = None if vs is None else autopilot.takeover_by(msg, vehicle)
         if what is None:
             return
         self.counters["mavlink.other_station_command"] += 1
-        vs.station_heard = (msg.get_srcSystem(), self.clock())   # also while its link is lost
+        heard = self.clock() if arrived is None else arrived
+        vs.station_heard = (msg.get_srcSystem(), heard)   # also while its link is lost
         self._taken_by_station(vs, f"system {msg.get_srcSystem()} sent it {what}")
 
     def _taken_by_station(self, vs: VehicleState, reason: str) -> None:

@@ -162,6 +162,25 @@ def test_a_station_heard_while_its_link_was_lost_makes_the_failsafe_the_humans(t
         rig.journal.close()
 
 
+def test_a_station_is_heard_at_its_frames_arrival_not_when_the_worker_took_it(tmp_path):
+    """The station's frame is stamped with its arrival (the daemon's, as every frame of the
+    vehicle's is), not the worker's clock when it took it: a worker behind on its input does
+    not move the station into (or out of) the outage's window."""
+    rig = _lost(tmp_path)
+    try:
+        vs = rig.core.vehicles[1]
+        station = mavlink2.MAVLink(None, 255, 190)
+        hold = station.command_long_encode(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0, 1, HOLD, 0, 0, 0, 0, 0)
+        msg = mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(hold.pack(station)))[0]
+        came = rig.now - 4.0   # it arrived 4 s before the worker took it
+        rig.core.handle_other_station(1, msg, arrived=came)
+        assert vs.station_heard == (255, came)
+        rig.core.handle_other_station(1, msg)   # nothing stamped it: the worker's clock
+        assert vs.station_heard == (255, rig.now)
+    finally:
+        rig.journal.close()
+
+
 @pytest.mark.parametrize("then", ["throttle", "rtl"])
 def test_what_follows_while_its_words_are_awaited_can_make_it_the_humans(tmp_path, then):
     """Its RC link's failsafe named, or its mode changed again, before a word of a GCS failsafe."""
