@@ -64,7 +64,9 @@ AUTOSTART_WAITING = "autostart: waiting for a vehicle's heartbeat"
 
 class Outputs(Protocol):
     def publish(self, topic: str, payload: bytes) -> None: ...   # "estimate" | "plan" | "diagnostics"
-    def send(self, vehicle: int, msg: Any) -> None: ...          # a pymavlink message to the vehicle
+    #: a pymavlink message to the vehicle; False when withheld, not sent (another service on
+    #: the prefix: neither commands), None or True when sent
+    def send(self, vehicle: int, msg: Any) -> bool | None: ...
     def commands_sent(self) -> None: ...   # a target was handed over: let it go out before anything else
 
 

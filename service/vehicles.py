@@ -569,10 +569,13 @@ class VehicleControl:
         return None if vs.hb_wall is None else self.heard.get(vs.vehicle, vs.hb_heard)
 
     def _send_command(self, vs: VehicleState, cmd: autopilot.Command) -> None:
-        """Send ``cmd`` to the vehicle's autopilot (system ``vs.vehicle``, ``autopilot_component``)."""
-        if isinstance(cmd, autopilot.ACKED_COMMANDS):
+        """Send ``cmd`` to the vehicle's autopilot (system ``vs.vehicle``, ``autopilot_component``).
+        Only one that went out is waited on for an answer (``commands_unanswered``, the signing
+        hint's count): one the outputs withheld (False: another service on the prefix) was
+        never the vehicle's to answer."""
+        sent = self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd, self.config.autopilot_component))
+        if sent is not False and isinstance(cmd, autopilot.ACKED_COMMANDS):
             vs.commands_unanswered += 1
-        self.out.send(vs.vehicle, autopilot.encode(self.mav, vs.vehicle, cmd, self.config.autopilot_component))
 
     def _on_command_ack(self, vs: VehicleState, ack: CommandAck, now: float, arrived: float) -> None:
         """A COMMAND_ACK of its autopilot, taken at ``now``, that arrived at ``arrived`` (clock s).

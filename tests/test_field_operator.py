@@ -329,3 +329,40 @@ def test_a_fleets_signing_vehicle_is_named_beside_one_that_answers(tmp_path):
     assert problems[2].startswith("vehicle 2: it signs its frames (MAVLink 2 signing), the service has no "
                                   "signing_key"), problems
     assert problems[2] in health["reasons"], health
+
+
+def test_commands_withheld_for_another_service_are_not_left_unanswered(tmp_path):
+    """With another service on the prefix the outputs withhold every command (send returns
+    False): none went out, so none is the vehicle's to answer and ``commands_unanswered``
+    (the signing hint's count) stays 0; once they go out again they count, until an ack."""
+    from test_faults_reboot import Rovers
+
+    rig = Rovers(tmp_path, vehicles=(1,), heard=False)
+    sent, withholding = rig.out.send, [True]
+
+    def send(vehicle, msg):
+        if withholding[0]:
+            return False
+        sent(vehicle, msg)
+        return True
+
+    rig.out.send = send
+    try:
+        vs = rig.core.vehicles[1]
+        for _ in range(8):   # heard, MANUAL and disarmed: the service keeps asking GUIDED and arm
+            rig.heartbeat(1, mode=0, armed=False)
+            rig.t_ms[1] += 500
+            rig.position(1)
+            rig.now += 0.5
+            rig.core.tick(rig.now)
+        assert vs.configure_commands >= 2 and rig.out.sent == []
+        assert vs.commands_unanswered == 0
+        withholding[0] = False
+        for _ in range(4):
+            rig.heartbeat(1, mode=0, armed=False)
+            rig.now += 0.5
+            rig.core.tick(rig.now)
+        acked = [m for _v, m in rig.out.sent if m.get_type() == "COMMAND_LONG"]
+        assert acked and vs.commands_unanswered == len(acked)
+    finally:
+        rig.journal.close()
