@@ -107,6 +107,12 @@ MAX_COORDINATE = 1e7    # m: |x|, |y| of LOCAL_POSITION_NED beyond this are impl
 MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (while the link is up)
 REBOOT_CONFIRM = 2.0    # s wall of telemetry only behind the newest sample before it counts as a reboot
 REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered burst is neither)
+#: s a live sample in order, after a boot-like heartbeat or samples behind the newest, may lag
+#: the vehicle's clock carried on from the newest sample by the arrivals between them before its
+#: clock restarted (a reboot after an uptime shorter than its boot plus REBOOT_CONFIRM: its new
+#: clock overtakes the newest sample before the reboot is confirmed); a vehicle up less than
+#: this before its reboot cannot be told from a live stream's delay (then the human wins)
+REBOOT_LAG = 1.0
 #: s an ATTITUDE's time may lag the newest position before it counts as a sample behind it (the
 #: two messages are sent apart; a reboot restarts the clock from 0)
 ATTITUDE_CLOCK_BACK = 1.0
@@ -304,6 +310,8 @@ class VehicleState:
     failsafe: FailsafeFacts = field(default_factory=FailsafeFacts)
     clock_checked: bool = True       # False: no command until a telemetry sample shows the clock went on
     back_count: int = 0
+    #: arrival (clock s) of the newest live telemetry sample (None: none in this process)
+    newest_arrived: float | None = None
     #: arrivals (clock s) of the last times its telemetry went on in order after falling behind (TWO_CLOCKS_TIMES)
     interleaved: deque = field(default_factory=lambda: deque(maxlen=TWO_CLOCKS_TIMES))
     two_clocks_wall: float | None = None   # wall s its telemetry was last seen on two clocks
@@ -907,10 +915,16 @@ class VehicleControl:
             self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED time {t:.3f} s jumps "
                                    f"{t - vs.telemetry_time:.0f} s ahead")
             return
+        if self._clock_restarted(vs, t, arrived):
+            self._rebooted(vs, t, now, how=f"its clock restarted: {t:.3f} s came "
+                                           f"{vs.newest_time + arrived - vs.newest_arrived - t:.1f} s behind its "
+                                           f"clock carried on from {vs.newest_time:.3f} s")
+            return
         if vs.back_since is not None:
             self._went_on_after_falling_behind(vs, arrived)
         vs.back_since, vs.back_count = None, 0
         vs.telemetry.append((t, x, y))
+        vs.newest_arrived = arrived
         if vs.boot_like is not None:   # its clock went on: no reboot, someone else's change
             self._judge_boot_like(vs)
         if vs.suspect:   # the clock went on after all: check them as they came
@@ -1012,25 +1026,39 @@ class VehicleControl:
         if vs.back_count >= REBOOT_SAMPLES and arrived - vs.back_since >= REBOOT_CONFIRM:
             self._rebooted(vs, t, now)
 
-    def _rebooted(self, vs: VehicleState, t: float, now: float) -> None:
+    def _clock_restarted(self, vs: VehicleState, t: float, arrived: float) -> bool:
+        """A live sample at ``t`` (in order, arrived at ``arrived``), the first after a
+        boot-like heartbeat (:attr:`VehicleState.boot_like`) or after samples behind the
+        newest, whose clock lags the vehicle's clock carried on from the newest sample (by the
+        arrivals between them) by REBOOT_LAG s or more: its clock restarted, and its new clock
+        overtook the newest sample before REBOOT_CONFIRM s of samples behind it confirmed the
+        reboot (:meth:`_clock_back`). A live stream's clock keeps pace with its arrivals; an
+        outage's recovered frames come late (``catching_up``), and are not judged so."""
+        if vs.newest_arrived is None or vs.catching_up or not vs.telemetry \
+                or (vs.boot_like is None and vs.back_since is None):
+            return False
+        return vs.newest_time + (arrived - vs.newest_arrived) - t >= REBOOT_LAG
+
+    def _rebooted(self, vs: VehicleState, t: float, now: float, how: str | None = None) -> None:
         """Take a rebooted vehicle out: never commanded again (not even to GUIDED and armed,
         which a heartbeat after the reboot would otherwise start), its bearings refused,
         reported (``link`` rebooted, ``vehicle.rebooted``, health degraded). The mission goes
-        on with the others; with none left it stops."""
+        on with the others; with none left it stops. ``how``: how its clock showed it (None:
+        it went back from the newest sample to ``t``)."""
         newest = vs.newest_time
+        how = f"its clock went back from {newest:.3f} s to {t:.3f} s" if how is None else how
         # journaled (with the mission's stop it causes, in one transaction) before anything
         # changes: a restart keeps it out
-        fact = ("control", vs.vehicle, self._link_fact(vs, "rebooted", f"its clock went back from {newest:.3f} s "
-                                                                        f"to {t:.3f} s"))
+        fact = ("control", vs.vehicle, self._link_fact(vs, "rebooted", how))
         stops = self.mission in (Mission.RUNNING, Mission.PAUSED) and all(
             o is vs or o.phase == Phase.OUT for o in self.vehicles.values())
 
         def out() -> None:
             # the one line an operator reads of it: what it means and what to do, which a
             # pause's line said just before (its boot's heartbeat) would otherwise contradict
-            log.warning("vehicle %d rebooted: telemetry at %.3f s after %.3f s; out of the mission%s, never "
-                        "commanded again (a resume is refused): start serve on a new --journal to drive it",
-                        vs.vehicle, t, newest, " (every vehicle rebooted: the mission stopped)" if stops else "")
+            log.warning("vehicle %d rebooted (%s): out of the mission%s, never commanded again (a resume is "
+                        "refused): start serve on a new --journal to drive it",
+                        vs.vehicle, how, " (every vehicle rebooted: the mission stopped)" if stops else "")
             self.counters["vehicle.rebooted"] += 1
             vs.phase, vs.journaled_link = Phase.OUT, "rebooted"
             vs.link, vs.target, vs.arrival_time = Link.REBOOTED, None, None
@@ -1039,8 +1067,7 @@ class VehicleControl:
                 self.reject("bearing", f"vehicle {vs.vehicle} rebooted: bearing at {b.time:.3f} s not used",
                             publish=False)
             vs.held, vs.suspect = [], []
-            self.reject("vehicle", f"vehicle {vs.vehicle} rebooted (its clock went back from {newest:.1f} s "
-                                   f"to {t:.1f} s): out of the mission, no longer commanded")
+            self.reject("vehicle", f"vehicle {vs.vehicle} rebooted ({how}): out of the mission, no longer commanded")
 
         if stops:
             self._set_mission(Mission.STOPPED, "every vehicle rebooted", also=[fact], then=out)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import time
 
+import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from conftest import query_json, station_command, wait_until
@@ -137,6 +138,7 @@ def test_a_redelivered_burst_of_old_telemetry_is_counted_not_a_reboot(tmp_path):
         assert len(rig.core.est.bearings) == n_bearings + 2   # the waiting one, then the step's
         for _ in range(4):   # later single stale samples, each after fresh ones: never a run
             rig.now += REBOOT_CONFIRM
+            rig.t_ms[1] += int(REBOOT_CONFIRM * 1000)   # its clock runs with the arrivals (a live vehicle's does)
             rig.heartbeat(1)
             rig.position(1, rig.t_ms[1] - 5000)
             rig.step(1)
@@ -350,6 +352,43 @@ def test_a_boot_time_heartbeat_before_the_new_clocks_telemetry_is_the_reboots_no
         rig.journal.close()
 
 
+@pytest.mark.parametrize("boot_ms", [0, 2000])
+def test_a_reboot_after_a_short_uptime_is_a_reboot_not_an_operators(tmp_path, boot_ms):
+    """A vehicle up only about 1.4 s reboots (2 s silent while it boots): its new clock, from 0
+    or from its power-on (``boot_ms``: one that kept running through the boot), overtakes the
+    newest sample before REBOOT_CONFIRM s of samples behind it, so the clock going back does
+    not show it; that the new clock lags the old one carried on by the arrivals does: the boot's
+    heartbeat (MANUAL, disarmed) is the reboot's, not an operator's pause, and nothing is sent."""
+    rig = Rovers(tmp_path, vehicles=(1,))
+    try:
+        rig.t_ms[1] = 1_000   # up a second
+        for _ in range(4):
+            rig.step(1)
+        vs = rig.core.vehicles[1]
+        assert vs.newest_time < REBOOT_CONFIRM and vs.link == "ready"
+        n = len(rig.sent_to(1))
+        rig.now += 2.0                                # silent while it boots
+        rig.t_ms[1] = boot_ms
+        rig.heartbeat(1, MANUAL, armed=False)
+        assert vs.boot_like is not None and vs.control == "service"
+        for k in range(30):                           # 3 s of its new clock at 10 Hz
+            if k % 10 == 0:
+                rig.heartbeat(1, MANUAL, armed=False)
+            rig.position(1)
+            rig.t_ms[1] += 100
+            rig.now += 0.1
+            rig.core.tick(rig.now)
+            if vs.link == "rebooted":
+                break
+        assert vs.link == "rebooted" and vs.control == "service", (vs.link, vs.control_reason)
+        assert rig.sent_to(1)[n:] == []
+        assert rig.core.counters.get("vehicle.paused_by_operator", 0) == 0
+        said = [r.reason for r in rig.core.rejections if r.key == "vehicle"]
+        assert said[0].startswith("vehicle 1 rebooted (its clock restarted: "), said
+    finally:
+        rig.journal.close()
+
+
 def test_a_reboot_seen_first_in_attitude_is_the_reboots_not_an_operators(tmp_path):
     """ArduPilot sends ATTITUDE from its boot but LOCAL_POSITION_NED only once its EKF has an
     origin, seconds later: the boot's heartbeat (MANUAL, disarmed) and ATTITUDE on a clock from
@@ -447,6 +486,8 @@ def test_an_operators_disarm_out_of_guided_that_looks_like_a_boot_still_pauses_t
         v3 = rig.core.vehicles[3]
         assert v3.control == "paused-by-operator" and v3.boot_like is None
         rig.now += 1.0                                # 2 s without a heartbeat of 1 and 2
+        for v in (1, 2):                              # their clocks run through it (a live vehicle's do)
+            rig.t_ms[v] += 2000
         rig.heartbeat(1, MANUAL, armed=False)
         v1 = rig.core.vehicles[1]
         assert v1.boot_like is not None and v1.link == "configuring"

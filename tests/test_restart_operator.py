@@ -431,6 +431,7 @@ def test_a_takeover_that_looked_like_a_boot_is_taken_at_its_heartbeat_not_when_i
         assert vs.phase == "awaiting-bearing"
         at, steps = rig.t_ms[1], vs.steps
         rig.now += 2.0   # its heartbeat silent (not yet lost)
+        rig.t_ms[1] += 2000   # its clock runs through the silence (a live vehicle's does)
         rig.heartbeat(1, MANUAL, False)
         assert vs.boot_like is not None and vs.control == "service"
         rig.t_ms[1] += 500

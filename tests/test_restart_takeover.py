@@ -279,6 +279,7 @@ def test_a_takeover_that_looked_like_a_boot_is_restored_at_its_heartbeat(tmp_pat
     try:
         vs = live.core.vehicles[1]
         live.now += 2.0
+        live.t_ms[1] += 2000   # its clock runs through the silence (a live vehicle's does)
         live.heartbeat(1, MANUAL, False)
         live.t_ms[1] += 500
         live.now += 0.5
