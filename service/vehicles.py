@@ -1046,6 +1046,9 @@ class VehicleControl:
         on with the others; with none left it stops. ``how``: how its clock showed it (None:
         it went back from the newest sample to ``t``)."""
         newest = vs.newest_time
+        # the journal's, serve's line's and the refusal's words of it
+        said = f"telemetry at {t:.3f} s after {newest:.3f} s" if how is None else how
+        refused = f"its clock went back from {newest:.1f} s to {t:.1f} s" if how is None else how
         how = f"its clock went back from {newest:.3f} s to {t:.3f} s" if how is None else how
         # journaled (with the mission's stop it causes, in one transaction) before anything
         # changes: a restart keeps it out
@@ -1056,9 +1059,9 @@ class VehicleControl:
         def out() -> None:
             # the one line an operator reads of it: what it means and what to do, which a
             # pause's line said just before (its boot's heartbeat) would otherwise contradict
-            log.warning("vehicle %d rebooted (%s): out of the mission%s, never commanded again (a resume is "
+            log.warning("vehicle %d rebooted: %s; out of the mission%s, never commanded again (a resume is "
                         "refused): start serve on a new --journal to drive it",
-                        vs.vehicle, how, " (every vehicle rebooted: the mission stopped)" if stops else "")
+                        vs.vehicle, said, " (every vehicle rebooted: the mission stopped)" if stops else "")
             self.counters["vehicle.rebooted"] += 1
             vs.phase, vs.journaled_link = Phase.OUT, "rebooted"
             vs.link, vs.target, vs.arrival_time = Link.REBOOTED, None, None
@@ -1067,7 +1070,7 @@ class VehicleControl:
                 self.reject("bearing", f"vehicle {vs.vehicle} rebooted: bearing at {b.time:.3f} s not used",
                             publish=False)
             vs.held, vs.suspect = [], []
-            self.reject("vehicle", f"vehicle {vs.vehicle} rebooted ({how}): out of the mission, no longer commanded")
+            self.reject("vehicle", f"vehicle {vs.vehicle} rebooted ({refused}): out of the mission, no longer commanded")
 
         if stops:
             self._set_mission(Mission.STOPPED, "every vehicle rebooted", also=[fact], then=out)
