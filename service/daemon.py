@@ -134,11 +134,13 @@ class _ZenohOutputs:
             except Exception:   # noqa: BLE001 - an observer (a live view) must not stop the worker
                 log.exception("output listener %r failed", listener)
 
-    def send(self, vehicle: int, msg: Any) -> None:
+    def send(self, vehicle: int, msg: Any) -> bool:
+        """Send ``msg`` to ``vehicle``; False when withheld (another service on the prefix)."""
         if self.svc.other_services():   # two services on one prefix: neither commands (Service.health)
             self.svc.withheld += 1
-            return
+            return False
         self.svc.links[vehicle].send(msg)
+        return True
 
     def commands_sent(self) -> None:
         """Yield this CPU once after a target's put: Zenoh's transmit thread, woken by the
@@ -724,7 +726,7 @@ class Service:
                 if self.order:
                     self._take_commands(core, now, before=(item[1], item[3]))
                 try:
-                    core.handle_other_station(item[1], item[2])
+                    core.handle_other_station(item[1], item[2], arrived=item[3])
                 finally:
                     self.order.taken(item[1])
             elif kind == "query":

@@ -103,8 +103,13 @@ def test_services_that_meet_while_running_both_stop_commanding_until_one_goes(tm
                     assert wait_until(lambda: svc_a.withheld >= 1 and svc_b.withheld >= 1, 30)
                     sent_while_met = _commands(list(frames))
                     withheld = svc_a.withheld, svc_b.withheld
+                    unanswered = [svc.core.vehicles[1].commands_unanswered for svc in (svc_a, svc_b)]
                     assert wait_until(lambda: svc_a.withheld > withheld[0] and svc_b.withheld > withheld[1], 30)
                     assert _commands(list(frames)) == sent_while_met
+                    # a withheld command never went out: none is waited on for an answer (the
+                    # signing hint counts only commands the vehicle could have answered)
+                    now_unanswered = [svc.core.vehicles[1].commands_unanswered for svc in (svc_a, svc_b)]
+                    assert all(n <= u for n, u in zip(now_unanswered, unanswered)), (now_unanswered, unanswered)
                     svc_b.stop()
                     assert wait_until(lambda: not svc_a.other_services(), 10)
                     assert svc_a.health()["other_services"] == []
