@@ -93,8 +93,9 @@ MAX_QUEUE_BYTES = 32 << 20
 #: inputs the worker takes off the queue before the periodic work, so a backlog goes into
 #: one estimator update (whose cost is mostly per update, not per bearing)
 DRAIN_BATCH = 4096
-#: bearings Zenoh's channel holds for the pump thread (see Service._pump_bearings)
+#: bearings (each at most MAX_PAYLOAD bytes) the pump's channel holds (see Service._on_bearing_sample)
 BEARING_CHANNEL = 4096
+BEARINGS_END_POLL = 0.5   # s: how often the pump looks for its subscriber's end while its channel is empty
 #: bearing publishers (Zenoh source ids) whose vehicle the sample-miss listener can name: the
 #: latest heard; a miss of one forgotten is counted without its vehicle ("a sensor")
 BEARING_SOURCES = 4096
@@ -282,14 +283,18 @@ class Service:
             # history + recovery: bearings the vehicles published while this service was down
             # (or a link was cut) are fetched from their publishers' caches; the core skips
             # those already in the journal (bearing.already_journaled)
+            # Zenoh's thread only sizes a sample and hands it to the pump's channel (bounded in
+            # samples, each at most MAX_PAYLOAD bytes: a larger one is passed on unread, as its size)
+            self._bearings, self._bearings_ended = queue.Queue(BEARING_CHANNEL), threading.Event()
             bearings = zenoh.ext.declare_advanced_subscriber(
-                self.session, f"{p}/*/bearing", zenoh.handlers.FifoChannel(BEARING_CHANNEL),
+                self.session, f"{p}/*/bearing",
+                zenoh.handlers.Callback(self._on_bearing_sample, self._end_bearings),
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
                 recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
             # bearings lost in transit that the sensor's cache no longer held: counted, named by
             # health (the listener is undeclared before its subscriber)
             self._subs += [bearings.sample_miss_listener(self._on_bearing_miss), bearings]
-            pump = threading.Thread(target=self._pump_bearings, args=(bearings,), name="service-bearings", daemon=True)
+            pump = threading.Thread(target=self._pump_bearings, name="service-bearings", daemon=True)
             pump.start()
             self._pumps.append(pump)
             # the snapshots a read is answered from, before the first read can come: a state read
@@ -560,11 +565,32 @@ class Service:
             self.order.handed_on(vehicle, link.arrived)
             self.inputs.put(("station", vehicle, msg, link.arrived))
 
-    def _on_bearing(self, sample: zenoh.Sample) -> None:
+    def _on_bearing_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh's callback of the bearing subscriber: the sample to the pump's channel (this
+        thread waits while it is full, as Zenoh's own channel did: nothing accepted is lost),
+        or, larger than MAX_PAYLOAD, only its key and size: a flood of large bearings is
+        refused unread, never held (the pump's channel bounds the bytes waiting)."""
+        size = len(sample.payload)
+        self._bearings.put(sample if size <= MAX_PAYLOAD else (str(sample.key_expr), size))
+
+    def _end_bearings(self) -> None:
+        """The bearing subscriber's drop (undeclared): the pump's channel ends once it is empty;
+        this thread never waits on a full one."""
+        self._bearings_ended.set()
+        try:
+            self._bearings.put_nowait(None)
+        except queue.Full:
+            pass
+
+    def _on_bearing(self, sample: zenoh.Sample | tuple[str, int]) -> None:
+        oversized = isinstance(sample, tuple)
         try:   # only the canonical key is a vehicle's (an ACL on it is not sidestepped by "01")
-            vehicle = keys.bearing_vehicle(self.config.prefix, str(sample.key_expr))
+            vehicle = keys.bearing_vehicle(self.config.prefix, sample[0] if oversized else str(sample.key_expr))
         except InputError as exc:
             self.inputs.put(("refused", "bearing", str(exc)))
+            return
+        if oversized:   # refused by the worker, on the vehicle's key, as the intake refuses it
+            self.inputs.put(("bearing_oversized", vehicle, sample[1]))
             return
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
         if sample.source_info is not None:   # whose bearings a sample-miss event is about
@@ -579,19 +605,24 @@ class Service:
         """Zenoh's sample-miss listener: bearings of one sensor it could not recover."""
         self.inputs.put_nowait(("missed", self._bearing_sources.get(str(miss.source)), miss.nb))
 
-    def _pump_bearings(self, subscriber) -> None:
+    def _pump_bearings(self) -> None:
         """Move bearings from the subscriber's channel to the worker's queue until it is
-        undeclared (its channel then ends). A sample it cannot read is one counted refusal:
-        whatever a peer sends, the pump goes on (it alone feeds the worker bearings)."""
-        try:
-            for sample in subscriber.handler:
-                try:
-                    self._on_bearing(sample)
-                except Exception as exc:  # noqa: BLE001 - foreign input: refused, never the pump's end
-                    self.inputs.put(("refused", "bearing", f"unreadable bearing sample: {type(exc).__name__}: "
-                                                         f"{str(exc)[:120]}"))
-        except zenoh.ZError:
-            pass
+        undeclared (its drop then ends the channel). A sample it cannot read is one counted
+        refusal: whatever a peer sends, the pump goes on (it alone feeds the worker bearings)."""
+        while True:
+            try:
+                sample = self._bearings.get(timeout=BEARINGS_END_POLL)
+            except queue.Empty:
+                if self._bearings_ended.is_set():
+                    return
+                continue
+            if sample is None:
+                return
+            try:
+                self._on_bearing(sample)
+            except Exception as exc:  # noqa: BLE001 - foreign input: refused, never the pump's end
+                self.inputs.put(("refused", "bearing", f"unreadable bearing sample: {type(exc).__name__}: "
+                                                     f"{str(exc)[:120]}"))
 
     def _on_put_to_queryable(self, sample: zenoh.Sample) -> None:
         """A sample put on ``<prefix>/service/**``, where only queryables are: nothing is done
@@ -733,6 +764,8 @@ class Service:
                 arrived = self.requests.take(item[4])
                 if arrived is not None:
                     self._request(core, item[1], item[2], item[3], arrived, now)
+            elif kind == "bearing_oversized":
+                core.refuse_oversized_bearing(item[1], item[2])
             elif kind == "refused":   # a request a callback refused at once: counted here
                 core.reject(item[1], item[2])
             elif kind == "missed":

@@ -62,7 +62,7 @@ class BearingIntake:
         if received is not None and self._received is None:
             self._received = received
         if len(payload) > MAX_PAYLOAD:
-            self._refuse_bearing(key_vehicle, f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+            self.refuse_oversized_bearing(key_vehicle, len(payload))
             return
         if self.bearing_keys is not None:
             why = self.bearing_keys.check(key_vehicle, payload, attachment)
@@ -107,6 +107,11 @@ class BearingIntake:
             vs.missed_wall = now
         self.reject("vehicle", f"{'a sensor' if vs is None else f'vehicle {vehicle}'}: {n} bearing(s) lost in "
                                "transit, no longer in its sensor's cache")
+
+    def refuse_oversized_bearing(self, key_vehicle: int | None, size: int) -> None:
+        """A bearing payload of ``size`` bytes, more than MAX_PAYLOAD, on ``key_vehicle``'s key:
+        refused unread (the daemon passes on only its size)."""
+        self._refuse_bearing(key_vehicle, f"payload of {size} bytes exceeds {MAX_PAYLOAD}")
 
     def _refuse_bearing(self, vehicle: int | None, reason: str) -> None:
         """Refuse a bearing on ``vehicle``'s key (None: not known) for ``reason``: counted and

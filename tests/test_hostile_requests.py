@@ -18,7 +18,6 @@ import contextlib
 import json
 from collections.abc import Iterator
 
-import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -283,9 +282,6 @@ def _rss_mb() -> float:
 
 
 # not strict: RSS is the process's, and heap another test of the worker freed may take the samples
-@pytest.mark.xfail(strict=False, reason="the bearing subscriber's FifoChannel holds BEARING_CHANNEL samples of any "
-                                        "size while the pump waits for the worker's full queue: bounded in samples, "
-                                        "not in bytes (service/daemon.py, reported for the Service restructuring)")
 def test_oversized_bearings_while_the_worker_is_busy_hold_bounded_memory(tmp_path):
     """600 bearings of 1 MB each, refused for their size, published while the worker is held
     in a long step: the service holds no more than a bound of their bytes (each is refused
