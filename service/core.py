@@ -401,19 +401,28 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         held upstream by its own push-back), at most ``backlog_grace`` s of it."""
         return now - max(since, min(self.behind_until(), since + self.config.backlog_grace))
 
-    def _heartbeat_undecoded(self, vs: VehicleState, heard: float, now: float) -> bool:
-        """A heartbeat of ``vs`` that arrived in time may still wait on its link's thread (its
-        inbox deep: a burst, a thread short of CPU): a frame that arrived before ``heard`` +
+    def _heartbeat_undecoded(self, oldest: float | None, heard: float, now: float) -> bool:
+        """A heartbeat that arrived in time may still wait on its link's thread (its inbox
+        deep: a burst, a thread short of CPU): a frame that arrived before ``heard`` +
         heartbeat_timeout is not decoded yet. Its frames are decoded in arrival order, so once
         every one of them is, a silence past the timeout is sure. Held at most
-        ``backlog_grace`` s past the timeout, as the service's own backlog (:meth:`_waited`)."""
-        return self._undecoded_before(vs, heard + self.config.heartbeat_timeout, now)
+        ``backlog_grace`` s past the timeout, as the service's own backlog (:meth:`_waited`).
+
+        ``oldest`` is the link's :attr:`undelivered_since` read *before* ``heard``: every
+        heartbeat that arrived before it was then decoded, so ``heard`` is at least as new as
+        each of them. Read the other way round, the thread may drain its inbox between the two
+        (a heartbeat read, then nothing undecoded) and a stale ``heard`` is judged silent."""
+        return self._undecoded_by(oldest, heard + self.config.heartbeat_timeout, now)
 
     def _undecoded_before(self, vs: VehicleState, deadline: float, now: float) -> bool:
         """A frame of ``vs`` that arrived before ``deadline`` (clock s) is not decoded yet on
         its link's thread (:attr:`undelivered_since`): what a verdict due at ``deadline``
         waits for may be among them. True at most ``backlog_grace`` s past the deadline."""
-        oldest = self.undelivered_since(vs.vehicle)
+        return self._undecoded_by(self.undelivered_since(vs.vehicle), deadline, now)
+
+    def _undecoded_by(self, oldest: float | None, deadline: float, now: float) -> bool:
+        """The frame that arrived at ``oldest`` (clock s; None: none waits), not decoded yet,
+        came before ``deadline``, and ``now`` is at most ``backlog_grace`` s past it."""
         return oldest is not None and oldest <= deadline and now - deadline <= self.config.backlog_grace
 
     def _looked(self, vs: VehicleState, now: float, staged: bool = False) -> bool:
@@ -600,11 +609,13 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.say_gate_restarts(now)
         for vs in self.vehicles.values():
             # its last heartbeat's arrival, not when the worker took it: a heartbeat that queued
-            # behind a backlog was heard when it arrived
+            # behind a backlog was heard when it arrived. The link's undecoded frames first, then
+            # the stamp (_heartbeat_undecoded: the thread may drain its inbox between the two)
+            undecoded = self.undelivered_since(vs.vehicle)
             heard = self.heard_at(vs)
             if heard is not None and vs.link not in (Link.LOST, Link.REBOOTED) and \
                     self._waited(heard, now) > self.config.heartbeat_timeout and \
-                    not self._heartbeat_undecoded(vs, heard, now):
+                    not self._heartbeat_undecoded(undecoded, heard, now):
                 vs.link, vs.configure_commands, vs.lost_heard = Link.LOST, 0, heard
                 self.counters["vehicle.heartbeat_lost"] += 1
                 self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - heard:.1f} s: "

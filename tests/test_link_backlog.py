@@ -306,3 +306,50 @@ def test_a_mission_upload_acked_while_the_inbox_is_full_is_no_takeover(tmp_path,
     assert counters.get("mavlink.MISSION_REQUEST_INT") == 1, counters   # kept in the reserve, decoded
     assert control == "service", reason
     assert counters.get("vehicle.paused_by_operator", 0) == 0, counters
+
+
+def test_a_link_thread_that_drains_its_inbox_while_the_tick_looks_does_not_lose_the_vehicle(tmp_path):
+    """In process (the link's thread a fake): its thread stuck, then let go just as a tick
+    looks, draining its whole inbox, the newest heartbeat stamped on arrival among it. Read
+    as the stamp first, then the link (nothing undecoded any more), the verdict used the stamp
+    from before the drain and lost a vehicle whose heartbeats never stopped (under load, 1 run
+    in 7 of the stuck-link test above). The link is read first, then the stamp: not lost;
+    then, nothing arriving after, lost once the newest heartbeat is past heartbeat_timeout."""
+    from test_policy import Outputs, _mav, _wire
+
+    from robustloc.service.core import ServiceCore
+    from robustloc.service.journal import Journal
+
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
+                           heartbeat_timeout=TIMEOUT, backlog_grace=GRACE)
+    journal = Journal(config.journal)
+    try:
+        core = ServiceCore(config, journal, Outputs(), clock=lambda: 10.0)
+        mav = _mav(1)
+        core.handle_mavlink(1, _wire(mav, mav.heartbeat_encode(10, 3, 1 | 128, 15, 4)), 10.0)
+        core.heard = {1: 10.0}
+        stuck = {"oldest": 10.2}   # the heartbeats from 10.2 s on wait on the link's thread
+
+        def undelivered_since(vehicle: int) -> float | None:
+            return stuck["oldest"] if vehicle == 1 else None
+
+        core.undelivered_since = undelivered_since
+        c, vs = core.counters, core.vehicles[1]
+        core.tick(13.0)   # 3 s after the last decoded one: held, its next ones undecoded
+        assert c["vehicle.heartbeat_lost"] == 0 and vs.link != "lost"
+
+        def drains_as_it_is_read(vehicle: int) -> float | None:
+            core.heard[1] = 13.4     # the thread decodes its inbox, the newest heartbeat's arrival
+            stuck["oldest"] = None
+            return undelivered_since(vehicle)
+
+        core.undelivered_since = drains_as_it_is_read
+        core.tick(13.5)
+        assert c["vehicle.heartbeat_lost"] == 0 and vs.link != "lost", core.rejections[-1].reason
+        core.undelivered_since = undelivered_since
+        core.tick(13.4 + TIMEOUT - 0.1)
+        assert c["vehicle.heartbeat_lost"] == 0
+        core.tick(13.4 + TIMEOUT + 0.1)   # silent since: lost
+        assert c["vehicle.heartbeat_lost"] == 1 and vs.link == "lost"
+    finally:
+        journal.close()
