@@ -205,40 +205,22 @@ def test_what_follows_while_its_words_are_awaited_can_make_it_the_humans(tmp_pat
         rig.journal.close()
 
 
-def test_its_ekf_failsafe_said_in_the_outage_makes_the_hold_the_humans(tmp_path):
-    """Rover's EKF failsafe enters HOLD and says "EKF failsafe!" (Rover/ekf_check.cpp); with
-    FS_OPTIONS' failsafe active in HOLD its GCS failsafe still says "GCS Failsafe" after it.
-    The HOLD seen when the link comes back may then be the EKF failsafe's, not the service's
-    lost link's: the human's, the reason naming the words."""
+@pytest.mark.parametrize("words", ["EKF failsafe!", "Crash: Going to HOLD"])
+def test_another_failsafe_said_in_the_outage_makes_the_hold_the_humans(tmp_path, words):
+    """Rover's EKF failsafe ("EKF failsafe!", Rover/ekf_check.cpp) and its crash check
+    ("Crash: Going to HOLD", Rover/crash_check.cpp) enter HOLD; its GCS failsafe may still say
+    "GCS Failsafe" in the same outage (with FS_OPTIONS' failsafe active in HOLD). The HOLD
+    seen when the link comes back is then not surely its GCS failsafe's: the human's, the
+    reason naming the other failsafe's words."""
     rig = _lost(tmp_path)
     try:
         vs, n = rig.core.vehicles[1], len(rig.out.sent)
-        _say(rig, "EKF failsafe!")
+        _say(rig, words)
         _say(rig, "GCS Failsafe")
         _back(rig, HOLD, 1.0)
         assert vs.control == "paused-by-operator", vs.control_reason
         assert vs.control_reason == LEFT + NOT_RESUMED + (
-            'its own words name another failsafe ("EKF failsafe!"), not the GCS failsafe of the '
-            "service's link"), vs.control_reason
-        assert GUIDED not in _set_modes(rig, n)
-    finally:
-        rig.journal.close()
-
-
-def test_a_crash_said_in_the_outage_makes_the_hold_the_humans(tmp_path):
-    """Rover's crash check says "Crash: Going to HOLD" and enters HOLD (Rover/crash_check.cpp,
-    mode reason CRASH_FAILSAFE); its GCS failsafe may say "GCS Failsafe" in the same outage.
-    The HOLD seen when the link comes back is then not surely its GCS failsafe's: the
-    human's, the reason naming the crash's words."""
-    rig = _lost(tmp_path)
-    try:
-        vs, n = rig.core.vehicles[1], len(rig.out.sent)
-        _say(rig, "Crash: Going to HOLD")
-        _say(rig, "GCS Failsafe")
-        _back(rig, HOLD, 1.0)
-        assert vs.control == "paused-by-operator", vs.control_reason
-        assert vs.control_reason == LEFT + NOT_RESUMED + (
-            'its own words name another failsafe ("Crash: Going to HOLD"), not the GCS failsafe of the '
+            f'its own words name another failsafe ("{words}"), not the GCS failsafe of the '
             "service's link"), vs.control_reason
         assert GUIDED not in _set_modes(rig, n)
     finally:
