@@ -283,8 +283,11 @@ class Service:
             # history + recovery: bearings the vehicles published while this service was down
             # (or a link was cut) are fetched from their publishers' caches; the core skips
             # those already in the journal (bearing.already_journaled)
-            # Zenoh's thread only sizes a sample and hands it to the pump's channel (bounded in
-            # samples, each at most MAX_PAYLOAD bytes: a larger one is passed on unread, as its size)
+            # the callback only sizes a sample and hands it to the pump's channel (bounded in
+            # samples, each at most MAX_PAYLOAD bytes: a larger one is passed on unread, as its
+            # size). zenoh-python calls it from a thread of its own, behind a queue of up to 256
+            # whole samples (Callback's default indirect=True): while both are full, those wait
+            # in full, so the bytes held are at most BEARING_CHANNEL x MAX_PAYLOAD + 256 samples
             self._bearings, self._bearings_ended = queue.Queue(BEARING_CHANNEL), threading.Event()
             bearings = zenoh.ext.declare_advanced_subscriber(
                 self.session, f"{p}/*/bearing",
@@ -566,8 +569,8 @@ class Service:
             self.inputs.put(("station", vehicle, msg, link.arrived))
 
     def _on_bearing_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh's callback of the bearing subscriber: the sample to the pump's channel (this
-        thread waits while it is full, as Zenoh's own channel did: nothing accepted is lost),
+        """The bearing subscriber's callback: the sample to the pump's channel (this thread
+        waits while it is full, as Zenoh's own channel did: nothing accepted is lost),
         or, larger than MAX_PAYLOAD, only its key and size: a flood of large bearings is
         refused unread, never held (the pump's channel bounds the bytes waiting)."""
         size = len(sample.payload)
