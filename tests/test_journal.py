@@ -15,7 +15,6 @@ import shutil
 import subprocess
 import sys
 import sqlite3
-import time
 from pathlib import Path
 
 import pytest
