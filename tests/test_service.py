@@ -400,10 +400,19 @@ def test_a_write_that_comes_after_a_long_restore_and_before_the_worker_runs_is_a
 
         svc._on_query = noted
         key = keys.service_queryable(config.prefix, "mission")
-        asking = threading.Thread(target=lambda: replies.extend(
-            pair.b.get(key, payload=b'{"command": "status"}', timeout=10.0)), daemon=True)
+
+        def ask():   # until the queryable's declaration has reached b, a get has no route and ends empty
+            deadline = time.monotonic() + 10.0
+            while True:
+                got = list(pair.b.get(key, payload=b'{"command": "status"}', timeout=10.0))
+                if reached.is_set() or time.monotonic() > deadline:
+                    replies.extend(got)
+                    return
+                time.sleep(0.05)
+
+        asking = threading.Thread(target=ask, daemon=True)
         asking.start()
-        assert reached.wait(10), "the write did not reach the service"
+        assert reached.wait(15), "the write did not reach the service"
         write_then_watch.asking = asking
         watch(svc)
 
@@ -412,7 +421,7 @@ def test_a_write_that_comes_after_a_long_restore_and_before_the_worker_runs_is_a
             pass
         monkeypatch.setattr(Service, "_watch_other_services", write_then_watch)
         with Service(config, session=pair.a, restore_progress=slow_restore):
-            write_then_watch.asking.join(15)
+            write_then_watch.asking.join(30)
         assert restoring and problems == [], problems
         assert len(replies) == 1 and replies[0].ok is not None, \
             [r.err.payload.to_bytes() if r.err else r.ok for r in replies]
