@@ -155,6 +155,10 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         #: vehicle -> when (clock s) the oldest of its link's frames not yet decoded and handed on
         #: arrived, None when none waits (MavlinkLink.undelivered_since); set by service.daemon
         self.undelivered_since: Callable[[int], float | None] = lambda _vehicle: None
+        #: (vehicle) -> the arrival (clock s) of its oldest frame not taken yet by the worker: on its
+        #: link's thread or in the worker's queue (worker.CommandOrder.untaken_since), None when
+        #: none; set by service.daemon
+        self.untaken_since: Callable[[int], float | None] = lambda _vehicle: None
         #: the arrivals (clock s, oldest first) of the vehicle's autopilot heartbeats that came
         #: and are not decoded yet (MavlinkLink.undelivered_heartbeats); set by service.daemon
         self.heartbeats_waiting: Callable[[int], tuple[float, ...]] = lambda _vehicle: ()
@@ -283,7 +287,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         looking = {v for kind, v, _ev in self._staged if kind == "bearing"}
         return {str(vs.vehicle): list(vs.telemetry[-1]) for vs in self.vehicles.values()
                 if vs.phase in (Phase.IDLE, Phase.COMPLETING) and vs.link == Link.READY and vs.telemetry
-                and self._looked(vs, now, staged=True)
+                and self._drained_to_handback(vs, now) and self._looked(vs, now, staged=True)
                 and (vs.vehicle in looking or not vs.starved(self.config.max_moves_without_bearing))}
 
     def _round_open(self, now: float, steps: bool = True) -> bool:
@@ -417,12 +421,13 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         ``max_moves_without_bearing`` moves in a row without a new bearing (then
         :meth:`_plan_and_send` holds it instead). Not while a bearing of its own is staged:
         the coming update applies it, then plans the vehicle on it (:meth:`flush`; a hand-back
-        or a re-plan between the two would miss it). With rounds, nothing is planned beside a
-        round held open (its flush plans them all) nor before every vehicle's first look
-        (the first round)."""
+        or a re-plan between the two would miss it). Not after a hand-back before its frames from
+        before it are taken (:meth:`_drained_to_handback`: the target is offset from the newest
+        sample). With rounds, nothing is planned beside a round held open (its flush plans them all) nor
+        before every vehicle's first look (the first round)."""
         return (vs.phase == Phase.IDLE and vs.link == Link.READY and vs.control == Control.SERVICE
-                and self.mission == Mission.RUNNING and bool(vs.telemetry) and not self.input_behind
-                and not self.closing
+                and self.mission == Mission.RUNNING and bool(vs.telemetry) and self._drained_to_handback(vs, now)
+                and not self.input_behind and not self.closing
                 and not any(kind == "bearing" and v == vs.vehicle for kind, v, _ev in self._staged)
                 and self._looked(vs, now) and (blind or not vs.starved(self.config.max_moves_without_bearing))
                 and not (self.config.rounds and (self._staged or self._round_open(now, steps=False))))
@@ -472,6 +477,17 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         came before ``deadline``, and ``now`` is at most ``backlog_grace`` s past it."""
         return oldest is not None and oldest <= deadline and now - deadline <= self.config.backlog_grace
 
+    def _drained_to_handback(self, vs: VehicleState, now: float) -> bool:
+        """Every frame of ``vs`` that arrived before its operator handed it back (live,
+        :attr:`VehicleState.handback_at`) has been taken: none waits undecoded on its link's
+        thread nor in the worker's queue (:attr:`untaken_since`), so its newest telemetry
+        sample is where it was then, or since. A resume waits for those frames only so long
+        (worker.CommandOrder) and the vehicle, GUIDED and armed, is ready at once: its samples
+        at rest may still wait behind it, and its first move is offset from the newest sample
+        (:meth:`_choose`). True when nothing is awaited, and at most ``backlog_grace`` s past
+        the hand-back (as the service's own backlog, :meth:`_undecoded_by`)."""
+        return vs.handback_at is None or not self._undecoded_by(self.untaken_since(vs.vehicle), vs.handback_at, now)
+
     def _looked(self, vs: VehicleState, now: float, staged: bool = False) -> bool:
         """The vehicle's first look before its first move: the estimator has a bearing of
         its own (the decision rule turns from it; ``staged``: or one is staged for the
@@ -504,6 +520,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if self.config.plan_candidates:
             self._unshown[vs.vehicle] = dec   # its scored grid: :meth:`_shown`, once the target is sent
         vs.target, vs.heading, vs.phase, vs.resends = target, heading, Phase.MOVING, 0
+        vs.handback_at = None   # planned on what came before the hand-back (_drained_to_handback)
         vs.count_plan()
         return step, heading, criterion, score, cur[0]
 

@@ -291,6 +291,7 @@ class Service:
             self.core.heard = self._heard
             self.core.behind_until = self.behind_until
             self.core.undelivered_since = self._undelivered_since
+            self.core.untaken_since = self.order.untaken_since
             self.core.heartbeats_waiting = self._heartbeats_waiting
             self.core.counter_sources.append(self._link_counters)
             # history + recovery: bearings the vehicles published while this service was down

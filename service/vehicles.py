@@ -303,8 +303,13 @@ class VehicleState:
     #: the wording of a refusal, BearingIntake._check_bearing)
     early: list = field(default_factory=list)
     #: a resume left for later (VehicleControl._retry_withheld): a restored target before live
-    #: telemetry, or one the report gate holds back
+    #: telemetry, one the report gate holds back, or the first plan after a hand-back waiting
+    #: for the frames that arrived before it (:attr:`handback_at`)
     resume_pending: bool = False
+    #: clock s its operator handed it back (live: :meth:`VehicleControl.release_operator`): its
+    #: first plan waits for the frames of it that arrived before then to be taken
+    #: (:meth:`ServiceCore._drained_to_handback`); None: nothing to wait for (planned since, or restored)
+    handback_at: float | None = None
     back_since: float | None = None  # arrival (clock s) of the first of the samples on a restarted clock
     #: a change the service did not make that looks like a boot (disarmed, out of GUIDED, in a
     #: heartbeat after BOOT_SILENCE s without one or with its telemetry behind its newest):
@@ -422,7 +427,7 @@ class VehicleState:
         was planned from where the vehicle was when the operator took it, and the vehicle is
         where the operator left it, so the service plans afresh from there."""
         self.control, self.control_reason, self.blind_moves = Control.SERVICE, "", 0
-        self.operator_since = None
+        self.operator_since, self.handback_at = None, None
         if self.phase in (Phase.MOVING, Phase.AWAITING_BEARING):
             self.phase, self.target, self.plan_time, self.arrival_time = Phase.IDLE, None, None, None
 
@@ -1166,6 +1171,12 @@ class VehicleControl:
         elif vs.phase == Phase.AWAITING_BEARING:
             pass  # arrived: re-sending would make the vehicle take another bearing
         elif vs.phase == Phase.IDLE:
+            if not self._drained_to_handback(vs, now):
+                # handed back with its frames from before still untaken: planned on the newest
+                # of them once they are (_retry_withheld on a sample, or the tick)
+                vs.resume_pending = True
+                self.counters["vehicle.handback_waited"] += 1
+                return
             self._plan_and_send(vs, now)
 
     def _check_budgets(self, vs: VehicleState) -> None:
@@ -1406,6 +1417,7 @@ class VehicleControl:
         log.warning("vehicle %d handed back to the service (%s): GUIDED and armed again, then planned from where "
                     "it is", vs.vehicle, reason)
         vs.handed_back()
+        vs.handback_at = now   # its first plan waits for its frames from before to be taken
         vs.reports.forget()   # the operator's destination stands until the service's next target
         vs.reports.stop_waiting()   # a human handed it back: no wait from before overrules that
         self.counters["vehicle.resumed"] += 1

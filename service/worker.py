@@ -385,14 +385,20 @@ class CommandOrder:
         if inputs:
             inputs.popleft()
 
-    def taken_before(self, vehicle: int, arrived: float) -> bool:
-        """Every frame of ``vehicle`` that arrived before ``arrived`` (monotonic s) has been
-        taken by the worker: none waits on its link's thread nor in the worker's queue."""
+    def untaken_since(self, vehicle: int) -> float | None:
+        """The arrival (monotonic s) of the oldest frame of ``vehicle`` the worker has not taken
+        yet, on its link's thread or in the worker's queue (None: none)."""
         # the link first: a frame it hands on meanwhile is in _link_inputs by the time that is read
         oldest = self.undelivered_since(vehicle)
         inputs = self._link_inputs.get(vehicle)
         if inputs:
             oldest = inputs[0] if oldest is None else min(oldest, inputs[0])
+        return oldest
+
+    def taken_before(self, vehicle: int, arrived: float) -> bool:
+        """Every frame of ``vehicle`` that arrived before ``arrived`` (monotonic s) has been
+        taken by the worker: none waits on its link's thread nor in the worker's queue."""
+        oldest = self.untaken_since(vehicle)
         return oldest is None or oldest > arrived
 
     def wait(self, arrived: float, vehicles: tuple[int, ...], name: str, query: Any, payload: bytes,

@@ -1,0 +1,106 @@
+"""The plan after a hand-back starts from where the vehicle is: from the newest of the
+telemetry samples that arrived before the operator handed it back, once they are all taken,
+not from the newest the worker had taken by then.
+
+Over real Zenoh (a pymavlink autopilot, the service's link thread held by a consumer as in
+tests/test_handback_order.py): the rover comes to rest while its samples wait undecoded, and
+the resume's wait for them is cut short; the vehicle, already GUIDED and armed (its operator's
+"guided"), is ready at once. Before, it was planned there and then from the last sample
+decoded, a metre and more short of where it stood.
+(docs/reliability.md, "A hand-back is taken in the order things arrived")
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import pytest
+from conftest import query_json, wait_until
+from test_handback_order import GUIDED, MANUAL, MISSION, Autopilot, Request, _held
+from test_link_backlog import held_link_service
+
+from robustloc.bridges import keys
+from robustloc.bridges.messages import Bearing, Plan
+from robustloc.service.config import ServiceConfig
+from robustloc.service import worker
+from robustloc.service.daemon import Service
+from robustloc.sim.scenarios import PRESETS
+
+GRACE = 6.0         # s: backlog_grace, which bounds the first plan's wait after the hand-back
+ORDER_WAIT = 0.5    # s: the resume's own wait for the frames before it (min(ORDER_WAIT, backlog_grace))
+
+
+class Rover(Autopilot):
+    """The pymavlink autopilot at ``pos`` (m, LOCAL_NED), which the test moves."""
+
+    def __init__(self, pair) -> None:
+        self.pos = (0.0, 0.0)
+        super().__init__(pair)
+
+    def ms(self) -> int:
+        return 1000 + int(1000 * (time.monotonic() - self.t0))
+
+    def position(self) -> None:
+        self.link.send(self.link.mav.local_position_ned_encode(self.ms(), *self.pos, 0, 0, 0, 0))
+
+
+class FirstPlan:
+    """The first plan the service publishes once :meth:`arm` was called, with the telemetry
+    sample the worker planned it from (read on the worker, as the plan is published)."""
+
+    def __init__(self, svc: Service) -> None:
+        self.svc, self.armed, self.seen = svc, threading.Event(), threading.Event()
+        self.plan: Plan | None = None
+        self.sample: tuple | None = None
+        svc.listeners.append(self._on_output)
+
+    def arm(self) -> None:
+        self.armed.set()
+
+    def _on_output(self, topic: str, payload: bytes) -> None:
+        if topic != "plan" or not self.armed.is_set() or self.seen.is_set():
+            return
+        self.plan, self.sample = Plan.from_bytes(payload), self.svc.core.vehicles[1].telemetry[-1]
+        self.seen.set()
+
+
+def test_a_rover_at_rest_behind_an_undecoded_backlog_is_planned_from_where_it_stopped(tmp_path, monkeypatch):
+    monkeypatch.setattr(worker, "ORDER_WAIT", ORDER_WAIT)   # cut short long before the plan's own bound
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
+                           heartbeat_timeout=3.0, backlog_grace=GRACE)
+    with held_link_service(config, Rover) as (svc, consumer, rover, pair):
+        vs, step = svc.core.vehicles[1], svc.core._step()
+        assert wait_until(lambda: vs.link == "ready", 20), vs.link
+        assert query_json(pair.b, MISSION, {"command": "start"})["ok"]
+        # a bearing of its own, so that a plan needs no wait for its first look
+        pub = pair.b.declare_publisher(keys.bearing("robustloc", 1))
+        pub.put(Bearing(vehicle=1, time=rover.ms() / 1000, azimuth=0.3, frame="world", sigma=0.1).to_bytes())
+        assert wait_until(lambda: vs.bearings_used >= 1, 20), vs.bearings_used
+        rover.mode = MANUAL   # the operator takes it, drives it 1 m north, and sets GUIDED
+        assert wait_until(lambda: vs.control == "paused-by-operator", 10), vs.control
+        stale = (1.0, 0.0)
+        rover.pos = stale
+        rover.mode = GUIDED
+        assert wait_until(lambda: vs.mode == GUIDED and vs.telemetry and vs.telemetry[-1][1:] == stale, 10), \
+            (vs.mode, list(vs.telemetry)[-2:])
+        # the service's link thread held: the rover's samples from here are undecoded
+        _held(svc, consumer, rover)
+        rest = (1.0, 2.0)
+        rover.pos = rest
+        link = svc.links[1]
+        assert wait_until(lambda: link.backlog["queued"] >= 3, 10), link.backlog
+        first = FirstPlan(svc)
+        first.arm()
+        resume = Request(pair.b, {"command": "resume", "vehicle": 1})
+        assert resume.done.wait(15) and resume.reply["ok"], resume.reply
+        assert resume.reply["mission"]["waited"]["complete"] is False, resume.reply   # cut short
+        assert vs.control == "service" and vs.link == "ready", (vs.control, vs.link)
+        consumer.resume()
+        assert first.seen.wait(20), (vs.phase, vs.link, svc.core.counters["vehicle.handback_waited"])
+        said = repr((first.plan, first.sample, list(vs.telemetry)[-4:]))
+        assert tuple(first.sample[1:]) == rest, said
+        assert math.dist(first.plan.target[:2], rest) == pytest.approx(step, abs=1e-6), said
+        assert svc.core.counters["vehicle.handback_waited"] >= 1
+        pub.undeclare()
