@@ -425,11 +425,16 @@ class VehicleState:
         service's again, its moves without a bearing counted from 0, and a step it was on
         given up (driving to its target, or arrived and awaiting its bearing): that target
         was planned from where the vehicle was when the operator took it, and the vehicle is
-        where the operator left it, so the service plans afresh from there."""
+        where the operator left it, so the service plans afresh from there. The targets it sent
+        before are no longer what the vehicle holds: the destination it reports until the
+        service's next target is its operator's, handed back with it (a restart reads the
+        hand-back the same way, so that report is no takeover after it either)."""
         self.control, self.control_reason, self.blind_moves = Control.SERVICE, "", 0
         self.operator_since, self.handback_at = None, None
         if self.phase in (Phase.MOVING, Phase.AWAITING_BEARING):
             self.phase, self.target, self.plan_time, self.arrival_time = Phase.IDLE, None, None, None
+        self.reports.forget()
+        self.reports.stop_waiting()   # a human handed it back: no wait from before overrules that
 
     def taken_over(self, reason: str, since: float | None) -> None:
         """Its operator took it (live, or read back from the journal): ``since``, vehicle clock s
@@ -1416,10 +1421,8 @@ class VehicleControl:
                             vehicle=vs.vehicle)
         log.warning("vehicle %d handed back to the service (%s): GUIDED and armed again, then planned from where "
                     "it is", vs.vehicle, reason)
-        vs.handed_back()
+        vs.handed_back()   # (the operator's destination stands until the service's next target)
         vs.handback_at = now   # its first plan waits for its frames from before to be taken
-        vs.reports.forget()   # the operator's destination stands until the service's next target
-        vs.reports.stop_waiting()   # a human handed it back: no wait from before overrules that
         self.counters["vehicle.resumed"] += 1
         self._count_blind_afresh(vs, reason)
         if vs.link == Link.READY:
