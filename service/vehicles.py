@@ -1141,8 +1141,27 @@ class VehicleControl:
             vs.guided_asked = True
             self._send_command(vs, SetMode(GUIDED))
         else:
+            self._stay_where_it_is(vs, now)
             self.counters["command.arm"] += 1
             self._send_command(vs, Arm(True))
+
+    def _stay_where_it_is(self, vs: VehicleState, now: float) -> None:
+        """Before ``vs`` is armed in GUIDED with no move of the service's to drive on (not
+        moving to a target of its own): a target where it is (its newest sample), when it may
+        hold another destination (it made steps, or reported one). Rover keeps its GUIDED
+        destination across a disarm (docs/ardupilot.md, section 5): armed again, it drives on to
+        the one it held (the service's from before its operator disarmed it, or the
+        operator's) until the service's next target, planned once it is ready, comes. Rover
+        takes a GUIDED target while disarmed; this one is the service's (reported, it is its
+        own) and holds it where it is."""
+        if (vs.phase == Phase.MOVING and vs.target is not None) or not vs.telemetry or (
+                vs.steps == 0 and vs.reports.last is None):
+            return
+        _t, x, y = vs.telemetry[-1]
+        vs.reports.expect(x, y, now)
+        self.counters["command.stay"] += 1
+        self.out.send(vs.vehicle, autopilot.position_target(vs.vehicle, x, y, int(1000 * vs.telemetry_time),
+                                                            self.config.autopilot_component))
 
     def end_failsafe_wait(self, vs: VehicleState, now: float, reason: str) -> None:
         """The operator hands ``vs`` to the service while its failsafe's words are awaited

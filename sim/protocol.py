@@ -493,6 +493,12 @@ class Rover(RoverMotion):
             self._take_bearing("armed")
             if self.leg is not None:   # a destination taken disarmed: its whole leg is driven from now
                 self.leg.start_us = self.time_us
+            elif self.mode == Mode.GUIDED and self.guided_target is not None and \
+                    float(np.max(np.abs(self.guided_target - self.belief))) > SAME_TARGET_M:
+                # the destination it held when disarmed short of it: Rover keeps it across a disarm
+                # (AR_WPNav::update only pauses while disarmed; neither disarm nor arm enters
+                # GUIDED again) and, armed again, drives on to it
+                self._start_leg(self.guided_target.copy(), LegKind.GUIDED)
             self._fly_plan(time.monotonic())
         else:
             self._stop()
