@@ -898,8 +898,8 @@ class VehicleControl:
                     # (no command before a telemetry sample in order, no on_complete action)
                     vs.boot_like, vs.clock_checked = (reason, now, vs.newest_time), False
                     self.counters["vehicle.boot_like_change"] += 1
-                else:
-                    self._operator_takeover(vs, reason)   # journaled before the link changes below
+                else:   # journaled before the link changes below
+                    self._operator_takeover(vs, reason, since=self._journal_newest(vs) if restored else None)
             if vs.link == Link.READY:
                 # said once: a takeover's own line (_operator_takeover) already says it
                 log.log(logging.INFO if vs.control == Control.OPERATOR else logging.WARNING,
@@ -912,6 +912,20 @@ class VehicleControl:
             vs.link = Link.READY if guided else Link.CONNECTED
         if vs.link == Link.CONFIGURING:
             self._configure(vs, now)
+
+    @staticmethod
+    def _journal_newest(vs: VehicleState) -> float:
+        """Vehicle clock s of the newest sample of ``vs`` the journal holds (its newest pose and
+        planning sample, :attr:`VehicleState.anchors`): when a change its first heartbeat after
+        a restart shows was made is not known, only that the service, still up then, had not
+        seen it. A takeover made while the service was down is dated there, not at the newest
+        live sample, which may have come before that heartbeat: a bearing taken after the date
+        is the operator's (it completes no step of the service's), the human's side of the
+        doubt (no message of the vehicle dates a mode change or a disarm)."""
+        times = [a[0] for a in vs.anchors]
+        if vs.pose_times is not None and len(vs.pose_times):
+            times.append(float(vs.pose_times[-1]))
+        return max(times) if times else vs.newest_time
 
     def _on_position(self, vs: VehicleState, pos: LocalPosition, now: float, arrived: float) -> None:
         vehicle = vs.vehicle
