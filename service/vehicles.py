@@ -1161,16 +1161,16 @@ class VehicleControl:
 
     def _stay_where_it_is(self, vs: VehicleState, now: float) -> None:
         """Before ``vs`` is armed in GUIDED with no move of the service's to drive on (not
-        moving to a target of its own): a target where it is (its newest sample), when it may
+        moving to, nor at, a target of its own): a target where it is (its newest sample), when it may
         hold another destination (it made steps, or reported one). Rover keeps its GUIDED
         destination across a disarm (docs/ardupilot.md, section 5): armed again, it drives on to
         the one it held (the service's from before its operator disarmed it, or the
         operator's) until the service's next target, planned once it is ready, comes. Rover
         takes a GUIDED target while disarmed; this one is the service's (reported, it is its
         own) and holds it where it is."""
-        if (vs.phase == Phase.MOVING and vs.target is not None) or not vs.telemetry or (
-                vs.steps == 0 and vs.reports.last is None):
-            return
+        if (vs.target is not None and vs.phase in (Phase.MOVING, Phase.AWAITING_BEARING, Phase.COMPLETING)) \
+                or not vs.telemetry or (vs.steps == 0 and vs.reports.last is None):
+            return   # its own target (the move, or at it: a target there would make it take another bearing)
         _t, x, y = vs.telemetry[-1]
         vs.reports.expect(x, y, now)
         self.counters["command.stay"] += 1
