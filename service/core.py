@@ -423,8 +423,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         the coming update applies it, then plans the vehicle on it (:meth:`flush`; a hand-back
         or a re-plan between the two would miss it). Not after a hand-back before its frames from
         before it are taken (:meth:`_drained_to_handback`: the target is offset from the newest
-        sample). With rounds, nothing is planned beside a round held open (its flush plans them all) nor
-        before every vehicle's first look (the first round)."""
+        sample). With rounds, nothing is planned beside a round held open (its flush plans
+        them all) nor before every vehicle's first look (the first round)."""
         return (vs.phase == Phase.IDLE and vs.link == Link.READY and vs.control == Control.SERVICE
                 and self.mission == Mission.RUNNING and bool(vs.telemetry) and self._drained_to_handback(vs, now)
                 and not self.input_behind and not self.closing

@@ -1161,8 +1161,8 @@ class VehicleControl:
 
     def _stay_where_it_is(self, vs: VehicleState, now: float) -> None:
         """Before ``vs`` is armed in GUIDED with no move of the service's to drive on (not
-        moving to, nor at, a target of its own): a target where it is (its newest sample), when it may
-        hold another destination (it made steps, or reported one). Rover keeps its GUIDED
+        moving to, nor at, a target of its own): a target where it is (its newest sample),
+        when it may hold another destination (it made steps, or reported one). Rover keeps its GUIDED
         destination across a disarm (docs/ardupilot.md, section 5): armed again, it drives on to
         the one it held (the service's from before its operator disarmed it, or the
         operator's) until the service's next target, planned once it is ready, comes. Rover

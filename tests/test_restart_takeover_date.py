@@ -24,7 +24,8 @@ def test_a_takeover_made_while_the_service_was_down_is_dated_at_the_journals_new
         assert vs.control == "paused-by-operator" and "while the service was down" in vs.control_reason, \
             vs.control_reason
         assert vs.operator_since == journaled, (vs.operator_since, journaled, live)
-        taken = [e.payload for e in rig.journal.events(("control",)) if e.payload.get("control") == "paused-by-operator"]
+        taken = [e.payload for e in rig.journal.events(("control",))
+                 if e.payload.get("control") == "paused-by-operator"]
         assert taken[-1]["since"] == journaled, taken[-1]
         assert not vs.completes_step(live)
     finally:
