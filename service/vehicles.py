@@ -303,8 +303,13 @@ class VehicleState:
     #: the wording of a refusal, BearingIntake._check_bearing)
     early: list = field(default_factory=list)
     #: a resume left for later (VehicleControl._retry_withheld): a restored target before live
-    #: telemetry, or one the report gate holds back
+    #: telemetry, one the report gate holds back, or the first plan after a hand-back waiting
+    #: for the frames that arrived before it (:attr:`handback_at`)
     resume_pending: bool = False
+    #: clock s its operator handed it back (live: :meth:`VehicleControl.release_operator`): its
+    #: first plan waits for the frames of it that arrived before then to be taken
+    #: (:meth:`ServiceCore._drained_to_handback`); None: nothing to wait for (planned since, or restored)
+    handback_at: float | None = None
     back_since: float | None = None  # arrival (clock s) of the first of the samples on a restarted clock
     #: a change the service did not make that looks like a boot (disarmed, out of GUIDED, in a
     #: heartbeat after BOOT_SILENCE s without one or with its telemetry behind its newest):
@@ -420,11 +425,16 @@ class VehicleState:
         service's again, its moves without a bearing counted from 0, and a step it was on
         given up (driving to its target, or arrived and awaiting its bearing): that target
         was planned from where the vehicle was when the operator took it, and the vehicle is
-        where the operator left it, so the service plans afresh from there."""
+        where the operator left it, so the service plans afresh from there. The targets it sent
+        before are no longer what the vehicle holds: the destination it reports until the
+        service's next target is its operator's, handed back with it (a restart reads the
+        hand-back the same way, so that report is no takeover after it either)."""
         self.control, self.control_reason, self.blind_moves = Control.SERVICE, "", 0
-        self.operator_since = None
+        self.operator_since, self.handback_at = None, None
         if self.phase in (Phase.MOVING, Phase.AWAITING_BEARING):
             self.phase, self.target, self.plan_time, self.arrival_time = Phase.IDLE, None, None, None
+        self.reports.forget()
+        self.reports.stop_waiting()   # a human handed it back: no wait from before overrules that
 
     def taken_over(self, reason: str, since: float | None) -> None:
         """Its operator took it (live, or read back from the journal): ``since``, vehicle clock s
@@ -888,8 +898,8 @@ class VehicleControl:
                     # (no command before a telemetry sample in order, no on_complete action)
                     vs.boot_like, vs.clock_checked = (reason, now, vs.newest_time), False
                     self.counters["vehicle.boot_like_change"] += 1
-                else:
-                    self._operator_takeover(vs, reason)   # journaled before the link changes below
+                else:   # journaled before the link changes below
+                    self._operator_takeover(vs, reason, since=self._journal_newest(vs) if restored else None)
             if vs.link == Link.READY:
                 # said once: a takeover's own line (_operator_takeover) already says it
                 log.log(logging.INFO if vs.control == Control.OPERATOR else logging.WARNING,
@@ -902,6 +912,20 @@ class VehicleControl:
             vs.link = Link.READY if guided else Link.CONNECTED
         if vs.link == Link.CONFIGURING:
             self._configure(vs, now)
+
+    @staticmethod
+    def _journal_newest(vs: VehicleState) -> float:
+        """Vehicle clock s of the newest sample of ``vs`` the journal holds (its newest pose and
+        planning sample, :attr:`VehicleState.anchors`): when a change its first heartbeat after
+        a restart shows was made is not known, only that the service, still up then, had not
+        seen it. A takeover made while the service was down is dated there, not at the newest
+        live sample, which may have come before that heartbeat: a bearing taken after the date
+        is the operator's (it completes no step of the service's), the human's side of the
+        doubt (no message of the vehicle dates a mode change or a disarm)."""
+        times = [a[0] for a in vs.anchors]
+        if vs.pose_times is not None and len(vs.pose_times):
+            times.append(float(vs.pose_times[-1]))
+        return max(times) if times else vs.newest_time
 
     def _on_position(self, vs: VehicleState, pos: LocalPosition, now: float, arrived: float) -> None:
         vehicle = vs.vehicle
@@ -1131,8 +1155,27 @@ class VehicleControl:
             vs.guided_asked = True
             self._send_command(vs, SetMode(GUIDED))
         else:
+            self._stay_where_it_is(vs, now)
             self.counters["command.arm"] += 1
             self._send_command(vs, Arm(True))
+
+    def _stay_where_it_is(self, vs: VehicleState, now: float) -> None:
+        """Before ``vs`` is armed in GUIDED with no move of the service's to drive on (not
+        moving to, nor at, a target of its own): a target where it is (its newest sample),
+        when it may hold another destination (it made steps, or reported one). Rover keeps its GUIDED
+        destination across a disarm (docs/ardupilot.md, section 5): armed again, it drives on to
+        the one it held (the service's from before its operator disarmed it, or the
+        operator's) until the service's next target, planned once it is ready, comes. Rover
+        takes a GUIDED target while disarmed; this one is the service's (reported, it is its
+        own) and holds it where it is."""
+        if (vs.target is not None and vs.phase in (Phase.MOVING, Phase.AWAITING_BEARING, Phase.COMPLETING)) \
+                or not vs.telemetry or (vs.steps == 0 and vs.reports.last is None):
+            return   # its own target (the move, or at it: a target there would make it take another bearing)
+        _t, x, y = vs.telemetry[-1]
+        vs.reports.expect(x, y, now)
+        self.counters["command.stay"] += 1
+        self.out.send(vs.vehicle, autopilot.position_target(vs.vehicle, x, y, int(1000 * vs.telemetry_time),
+                                                            self.config.autopilot_component))
 
     def end_failsafe_wait(self, vs: VehicleState, now: float, reason: str) -> None:
         """The operator hands ``vs`` to the service while its failsafe's words are awaited
@@ -1166,6 +1209,12 @@ class VehicleControl:
         elif vs.phase == Phase.AWAITING_BEARING:
             pass  # arrived: re-sending would make the vehicle take another bearing
         elif vs.phase == Phase.IDLE:
+            if not self._drained_to_handback(vs, now):
+                # handed back with its frames from before still untaken: planned on the newest
+                # of them once they are (_retry_withheld on a sample, or the tick)
+                vs.resume_pending = True
+                self.counters["vehicle.handback_waited"] += 1
+                return
             self._plan_and_send(vs, now)
 
     def _check_budgets(self, vs: VehicleState) -> None:
@@ -1405,9 +1454,8 @@ class VehicleControl:
                             vehicle=vs.vehicle)
         log.warning("vehicle %d handed back to the service (%s): GUIDED and armed again, then planned from where "
                     "it is", vs.vehicle, reason)
-        vs.handed_back()
-        vs.reports.forget()   # the operator's destination stands until the service's next target
-        vs.reports.stop_waiting()   # a human handed it back: no wait from before overrules that
+        vs.handed_back()   # (the operator's destination stands until the service's next target)
+        vs.handback_at = now   # its first plan waits for its frames from before to be taken
         self.counters["vehicle.resumed"] += 1
         self._count_blind_afresh(vs, reason)
         if vs.link == Link.READY:
