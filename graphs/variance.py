@@ -31,10 +31,15 @@ stays conservative). The variance factor ``S / (n - 2)`` estimates ``(true / tol
 (docs/api.md#servicehealth) and ``EstimatorConfig.covariance_scale = "residual"`` scales
 the published source covariance by the factor when it is significantly above 1
 (docs/science.md, "scaling the covariance by the bearing residual").
+
+:func:`chi2_tails` and :func:`chi2_quantile` are the project's one home of the chi-square
+distribution (any dof): this test's, and the comparison's NEES test over runs
+(``sim.stats.nees_test``).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -93,6 +98,33 @@ def chi2_tails(x: float, dof: float) -> tuple[float, float]:
             break
     upper = min(1.0, math.exp(log_front) * h)
     return 1.0 - upper, upper
+
+
+@functools.lru_cache(maxsize=256)
+def chi2_quantile(q: float, dof: float) -> float:
+    """x with P(X <= x) = ``q`` for X ~ chi^2(dof), 0 < q < 1, any dof > 0: bisection on
+    :func:`chi2_tails`, on the lower tail below q = 1/2 and the upper one above, so a
+    quantile far in either tail is found from a tail kept to its relative precision."""
+    if not 0.0 < q < 1.0:
+        raise ValueError(f"chi2_quantile: q must be in (0, 1), got {q!r}")
+    chi2_tails(1.0, dof)                     # the dof's check
+
+    def below(x: float) -> bool:             # P(X <= x) < q
+        lower, upper = chi2_tails(x, dof)
+        return lower < q if q <= 0.5 else upper > 1.0 - q
+
+    lo, hi = 0.0, float(dof) + 20.0 * math.sqrt(2.0 * dof) + 50.0
+    while below(hi):
+        lo, hi = hi, 2.0 * hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if below(mid):
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
 
 
 @dataclass(frozen=True)

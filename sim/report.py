@@ -51,14 +51,15 @@ import numpy as np
 
 from robustloc.graphs.planner import kernel_loaded
 from robustloc.graphs.records import model_floors
+from robustloc.graphs.variance import chi2_quantile
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult
-from robustloc.sim.stats import (MIN_CI_RUNS, chi2_even_quantile, holm, mean_ci, min_runs_for_significance,
+from robustloc.sim.stats import (MIN_CI_RUNS, holm, mean_ci, min_runs_for_significance,
                                  nees_test, median_ci, min_runs_for_quantile_ends, paired_comparison, quantile_ci, steps_to_accuracy,
                                  verdict, worst_case_percentile)
 from robustloc.sim.scenarios import scenario_toml
 from robustloc.sim.strategies import family
 
-CHI2_2_95 = chi2_even_quantile(0.95, 2)   # 95 % quantile of chi^2 with 2 dof, 5.99
+CHI2_2_95 = chi2_quantile(0.95, 2)   # 95 % quantile of chi^2 with 2 dof, 5.99
 #: significance level of every paired verdict (after Holm's adjustment over the strategies)
 ALPHA = 0.05
 #: accuracy levels of "steps to reach", as fractions of the initial range

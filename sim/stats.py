@@ -25,7 +25,9 @@ so two strategies are compared *paired*, run by run:
   a level to the end of the run;
 - :func:`nees_test`: the chi-square test of an estimator's consistency over runs (the sum of
   n independent NEES of a d-dimensional estimate is chi^2 with n d degrees of freedom when
-  the claimed covariance is right), two-sided, with the 95 % band of the mean NEES.
+  the claimed covariance is right), two-sided, with the 95 % band of the mean NEES (the
+  chi-square tails and quantiles: :func:`robustloc.graphs.variance.chi2_tails` and
+  :func:`~robustloc.graphs.variance.chi2_quantile`, the project's one home of them).
 
 A run without an estimate has an infinite error: it ranks as the worst, never as missing.
 """
@@ -36,6 +38,8 @@ import functools
 import math
 
 import numpy as np
+
+from robustloc.graphs.variance import chi2_quantile, chi2_tails
 
 #: bootstrap resamples of every interval
 BOOTSTRAP = 2000
@@ -481,34 +485,6 @@ def steps_to_accuracy(errors, level: float) -> np.ndarray:
     return np.where(last_above == steps - 1, np.inf, last_above + 2.0)
 
 
-def chi2_even_sf(x: float, dof: int) -> float:
-    """P(X > x) for X ~ chi^2 with an even number ``dof`` of degrees of freedom (exact: the
-    Poisson sum ``sum_{i < dof/2} e^-l l^i / i!`` with ``l = x / 2``)."""
-    if dof < 2 or dof % 2:
-        raise ValueError(f"chi2_even_sf: dof must be a positive even integer, got {dof!r}")
-    if not x > 0.0:
-        return 1.0
-    lam = 0.5 * float(x)
-    i = np.arange(dof // 2)
-    log_factorial = np.concatenate(([0.0], np.cumsum(np.log(np.arange(1, dof // 2)))))
-    logs = -lam + i * math.log(lam) - log_factorial
-    top = float(np.max(logs))
-    return float(min(1.0, math.exp(top) * np.sum(np.exp(logs - top))))
-
-
-@functools.lru_cache(maxsize=256)
-def chi2_even_quantile(q: float, dof: int) -> float:
-    """x with P(X <= x) = q for X ~ chi^2(dof), dof even (bisection on :func:`chi2_even_sf`)."""
-    lo, hi = 0.0, float(dof) + 20.0 * math.sqrt(2.0 * dof) + 50.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if 1.0 - chi2_even_sf(mid, dof) < q:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
-
-
 def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
     """Chi-square consistency test of NEES values over independent runs (nan = no covariance,
     left out and counted). Under a right covariance, ``sum NEES ~ chi^2(n dim)``.
@@ -528,9 +504,8 @@ def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
         return out
     dof = n * dim
     total = float(np.sum(fin))
-    p_over = chi2_even_sf(total, dof)
-    p_under = 1.0 - p_over
-    out.update(mean=total / n, band=(chi2_even_quantile(alpha / 2, dof) / n, chi2_even_quantile(1 - alpha / 2, dof) / n),
+    p_under, p_over = chi2_tails(total, dof)
+    out.update(mean=total / n, band=(chi2_quantile(alpha / 2, dof) / n, chi2_quantile(1 - alpha / 2, dof) / n),
                p_over=p_over, p_under=p_under, p=min(1.0, 2.0 * min(p_over, p_under)))
     out["verdict"] = ("overconfident" if p_over < alpha / 2 else "underconfident" if p_under < alpha / 2
                       else "consistent")
@@ -538,7 +513,7 @@ def nees_test(nees, dim: int = 2, alpha: float = 0.05) -> dict:
 
 
 __all__ = ["BOOTSTRAP", "EXACT_MAX", "MIN_CI_RUNS", "P95_CI_RUNS", "bootstrap_ci", "median_ci", "median_ci_coverage", "mean_ci", "quantile_ci",
-           "quantile_ci_coverage", "quantile_ci_ranks", "chi2_even_quantile", "clopper_pearson", "chi2_even_sf", "holm",
+           "quantile_ci_coverage", "quantile_ci_ranks", "clopper_pearson", "holm",
            "min_runs_for_quantile_ci", "min_runs_for_quantile_ends", "min_runs_for_significance", "nees_test", "paired_comparison", "paired_ratio", "smallest_signed_rank_p",
            "steps_to_accuracy", "verdict", "wilcoxon_signed_rank", "win_rate_ci",
            "worst_case_percentile"]

@@ -15,10 +15,10 @@ import pytest
 from robustloc.errors import ConfigError, InputError
 from robustloc.graphs.estimator import make_estimator
 from robustloc.graphs.records import EstimatorConfig
-from robustloc.graphs.variance import FIT_DOF, VARIANCE_TEST_ALPHA, bearing_variance_test, chi2_tails
+from robustloc.graphs.variance import FIT_DOF, VARIANCE_TEST_ALPHA, bearing_variance_test, chi2_quantile, chi2_tails
 from robustloc.service.config import ServiceConfig, load_config
 from robustloc.sim.compare import compare
-from robustloc.sim.stats import chi2_even_sf, clopper_pearson, nees_test
+from robustloc.sim.stats import clopper_pearson, nees_test
 
 SOURCE = np.array([0.0, 1.0])
 TOLD = 0.05            # rad: the bearing std the estimator is told
@@ -26,12 +26,42 @@ STEPS = 60
 STEP = 0.05            # m, along +x: the source 1 m off the line
 
 
+def _even_dof_upper_tail(x: float, dof: int) -> float:
+    """P(X > x), X ~ chi^2(dof) with dof even: the Poisson sum sum_{i < dof/2} e^-l l^i / i!,
+    l = x / 2, its terms in logs (the reference the continued fraction and series must meet)."""
+    lam = x / 2
+    logs = [-lam + i * math.log(lam) - math.lgamma(i + 1) for i in range(dof // 2)]
+    top = max(logs)
+    return math.exp(top) * math.fsum(math.exp(v - top) for v in logs)
+
+
 @pytest.mark.parametrize("dof", [2, 4, 10, 118, 3000])
 def test_chi2_tails_are_the_exact_even_dof_sum(dof):
     for x in (0.1 * dof, 0.5 * dof, dof, 1.5 * dof, 3.0 * dof + 10):
         lower, upper = chi2_tails(x, dof)
-        assert upper == pytest.approx(chi2_even_sf(x, dof), rel=1e-9, abs=1e-300)
+        assert upper == pytest.approx(_even_dof_upper_tail(x, dof), rel=1e-9, abs=1e-300)
         assert lower + upper == pytest.approx(1.0, abs=1e-12)
+
+
+def test_chi2_tails_and_quantiles_hand_computed():
+    # dof 2: P(X > x) = exp(-x/2); dof 4: exp(-x/2) (1 + x/2)
+    for x in (0.1, 1.0, 5.991464547107979, 30.0):
+        assert chi2_tails(x, 2)[1] == pytest.approx(math.exp(-x / 2), rel=1e-12)
+        assert chi2_tails(x, 4)[1] == pytest.approx(math.exp(-x / 2) * (1 + x / 2), rel=1e-12)
+    assert chi2_quantile(0.95, 2) == pytest.approx(-2 * math.log(0.05), rel=1e-12)       # 5.9915
+    assert chi2_quantile(0.975, 16) == pytest.approx(28.845350723404742, rel=1e-9)   # tables: 28.845
+    assert chi2_quantile(0.025, 400) == pytest.approx(346.48, abs=0.01)              # tables: 346.482
+    assert chi2_quantile(0.95, 1) == pytest.approx(1.959963984540054**2, rel=1e-12)  # the normal's 97.5 % squared
+    assert chi2_quantile(0.95, 3) == pytest.approx(7.814727903251178, rel=1e-9)      # tables: 7.815
+    # far in either tail, the quantile's tail is the one asked for, to its relative precision
+    for q, dof in ((1e-12, 4), (1 - 1e-12, 4), (1e-6, 1), (1 - 1e-9, 3000)):
+        lower, upper = chi2_tails(chi2_quantile(q, dof), dof)
+        assert (lower if q < 0.5 else upper) == pytest.approx(min(q, 1 - q), rel=1e-6)
+    for bad in (0.0, 1.0, -0.5, math.nan):
+        with pytest.raises(ValueError, match="q must be in"):
+            chi2_quantile(bad, 4)
+    with pytest.raises(ValueError, match="dof must be"):
+        chi2_quantile(0.5, 0)
 
 
 def test_chi2_tails_for_odd_dof_and_small_tails():

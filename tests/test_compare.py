@@ -11,11 +11,12 @@ import pytest
 
 from robustloc.cli import main as cli_main
 from robustloc.errors import ConfigError
+from robustloc.graphs.variance import chi2_quantile
 from robustloc.sim.compare import compare
 from robustloc.sim.compare_run import COLUMNS, RunSpec, crlb_of_path, crlb_sqrt_trace, simulate_run
 from robustloc.sim.report import checkpoints
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.stats import bootstrap_ci, chi2_even_quantile
+from robustloc.sim.stats import bootstrap_ci
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
 
 
@@ -139,7 +140,7 @@ def test_the_graph_bound_is_the_estimators_where_odometry_dominates():
     graph = np.array([r.graph_bound for r in runs])
     known = np.array([r.rows[-1][col("crlb")] for r in runs])
     assert np.all(graph >= known * (1 - 1e-9)) and np.median(graph / known) > 5
-    lo, hi = chi2_even_quantile(0.0005, 8), chi2_even_quantile(0.9995, 8)
+    lo, hi = chi2_quantile(0.0005, 8), chi2_quantile(0.9995, 8)
     assert lo <= float(np.sum((err / graph) ** 2)) <= hi
     assert float(np.sum((err / known) ** 2)) > hi
     # paper-2016's odometry is negligible against +-10 deg bearings: the two bounds agree

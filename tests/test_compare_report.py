@@ -18,11 +18,11 @@ import pytest
 
 from robustloc.cli import main as cli_main
 from robustloc.errors import ConfigError
+from robustloc.graphs.variance import chi2_quantile
 from robustloc.sim.compare import compare
 from robustloc.sim.report import MIN_SHAPE_PATH, claims, markdown, metre_decimals, paired_block, seeds_markdown, thirty_percent_line
 from robustloc.scenario_files import NUMERIC_KEYS, TRUTH_KEYS, load_mission
 from robustloc.sim.scenarios import load_scenario
-from robustloc.sim.stats import chi2_even_quantile
 
 
 def _summary(runs=60, path_length=1.2, circle_ci=(0.9, 1.0), spiral_ci=(0.4, 0.6), strategies=2, ratio=0.5, seed=0):
@@ -609,7 +609,7 @@ def test_below_the_floors_the_summary_says_so_and_the_bound_is_not_beaten(tmp_pa
     assert any("ODOMETRY_STD_FLOOR" in f for f in s["model_floors"])
     e = s["strategies"]["identification-d"]
     n = 8
-    lo = chi2_even_quantile(0.0005, 8)
+    lo = chi2_quantile(0.0005, 8)
     assert n * e["graph_bound_ratio"] ** 2 >= lo
     assert n * e["model_bound_ratio"] ** 2 < lo and e["model_bound_ratio"] < 0.05
     md = (tmp_path / "summary.md").read_text()

@@ -8,15 +8,14 @@ import math
 import numpy as np
 import pytest
 
+from robustloc.graphs.variance import chi2_quantile
 from robustloc.sim.report import _p95
 from robustloc.sim.stats import (
     MIN_CI_RUNS,
     P95_CI_RUNS,
     _signed_rank_null,
     bootstrap_ci,
-    chi2_even_quantile,
     clopper_pearson,
-    chi2_even_sf,
     holm,
     mean_ci,
     median_ci,
@@ -119,19 +118,6 @@ def test_steps_to_accuracy():
     assert list(steps_to_accuracy(e, 0.05)) == [4.0, 1.0, np.inf, 2.0]
 
 
-def test_chi2_even_sf_and_quantile_hand_computed():
-    # dof 2: P(X > x) = exp(-x/2); dof 4: exp(-x/2) (1 + x/2)
-    for x in (0.1, 1.0, 5.991464547107979, 30.0):
-        assert chi2_even_sf(x, 2) == pytest.approx(math.exp(-x / 2), rel=1e-12)
-        assert chi2_even_sf(x, 4) == pytest.approx(math.exp(-x / 2) * (1 + x / 2), rel=1e-12)
-    assert chi2_even_sf(0.0, 6) == 1.0
-    assert chi2_even_quantile(0.95, 2) == pytest.approx(5.991464547107979, rel=1e-9)
-    assert chi2_even_quantile(0.975, 16) == pytest.approx(28.845350723404742, rel=1e-9)   # tables: 28.845
-    assert chi2_even_quantile(0.025, 400) == pytest.approx(346.48, abs=0.01)              # tables: 346.482
-    with pytest.raises(ValueError):
-        chi2_even_sf(1.0, 3)
-
-
 def test_nees_test_size_under_the_null_and_power_against_a_wrong_covariance():
     # 800 sets of 12 runs of a 2-D Gaussian estimate: with the right covariance the NEES is
     # chi^2(2) and the two-sided test rejects ~5 % (Binomial(800, 0.05): 40, sd 6.2)
@@ -153,7 +139,7 @@ def test_nees_test_counts_runs_without_a_covariance_and_gives_the_band():
     t = nees_test([1.0, np.nan, 3.0, np.inf])
     assert (t["n"], t["missing"], t["mean"]) == (2, 2, 2.0)
     lo, hi = t["band"]
-    assert lo == pytest.approx(chi2_even_quantile(0.025, 4) / 2) and hi == pytest.approx(chi2_even_quantile(0.975, 4) / 2)
+    assert lo == pytest.approx(chi2_quantile(0.025, 4) / 2) and hi == pytest.approx(chi2_quantile(0.975, 4) / 2)
     assert t["verdict"] == "consistent" and lo < 2.0 < hi
     assert nees_test([np.nan])["verdict"] == "no estimate"
 
