@@ -17,8 +17,8 @@ import math
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
-from robustloc.errors import ConfigError, InputError
-from robustloc.graphs.models import BearingNoise, MotionNoise, uniform_std
+from robustloc.errors import ConfigError, InputError, kind_text, refused_text
+from robustloc.graphs.models import BEARING_NOISE_KINDS, BearingNoise, MotionNoise, uniform_std
 from robustloc.graphs.records import BEARING_STD_MAX
 
 FRAMES = ("world", "body")
@@ -60,8 +60,9 @@ class MissionModel:
     def __post_init__(self) -> None:
         def finite(name: str, positive: bool = False) -> None:
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 or (
-                    positive and v == 0):
+            if not isinstance(v, (int, float)) or isinstance(v, bool):
+                raise ConfigError(f"mission {self.name!r}: {name} must be a number, got {kind_text(v)}")
+            if not math.isfinite(v) or v < 0 or (positive and v == 0):
                 kind = "positive" if positive else "non-negative"
                 raise ConfigError(f"mission {self.name!r}: {name} must be a finite {kind} number, got {v!r}")
 
@@ -75,8 +76,11 @@ class MissionModel:
             raise ConfigError(f"mission {self.name!r}: heading_bound_deg must be in [0, {MAX_HEADING_BOUND_DEG:g}] deg "
                               "(the odometry model's first-order heading error is consistent up to there), "
                               f"got {self.heading_bound_deg!r}")
-        if self.sensor_frame not in FRAMES:
-            raise ConfigError(f"mission {self.name!r}: sensor_frame must be 'world' or 'body', got {self.sensor_frame!r}")
+        for name, allowed in (("sensor_frame", FRAMES), ("bearing_noise", BEARING_NOISE_KINDS)):
+            v = getattr(self, name)
+            if not isinstance(v, str) or v not in allowed:
+                raise ConfigError(f"mission {self.name!r}: {name} must be one of {', '.join(allowed)}, "
+                                  f"got {refused_text(v, str)}")
         try:
             self.bearing_noise_model
         except InputError as exc:
@@ -131,7 +135,7 @@ class MissionModel:
         values = {k: v for k, v in data.items() if k in known}
         values.setdefault("name", name)
         if not isinstance(values["name"], str):
-            raise ConfigError(f"{where}: name must be a string, got {values['name']!r}")
+            raise ConfigError(f"{where}: name must be a string, got {kind_text(values['name'])}")
         wide = values.get("heading_bound_deg")
         keep_wide = (not heading_limit and isinstance(wide, (int, float)) and not isinstance(wide, bool)
                      and math.isfinite(wide) and wide > MAX_HEADING_BOUND_DEG)

@@ -7,6 +7,8 @@ below rather than inventing new roots.
 
 from __future__ import annotations
 
+import datetime
+
 
 class RobustlocError(Exception):
     """Root of every error robustloc raises on purpose."""
@@ -82,3 +84,34 @@ def one_line(text: str, limit: int = REASON_CHARS) -> str:
     elided with its length): the form every refusal's reason is kept and sent in."""
     text = text.replace("\r", "\\r").replace("\n", "\\n")
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def kind_text(value: object) -> str:
+    """A value of the wrong type as a type error names it: its kind in the words of the TOML
+    and JSON files it comes from, then the value (:func:`shown`): "the string '1'", "the
+    boolean true", "the number 2.5", "the list [1, 2]", "the table {'a': 1}", "null", "the
+    date-time 1979-05-27" (TOML's dates and times), so that ``step = "1"`` is refused as
+    "step must be a number, got the string '1'", not as a number out of range."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return f"the boolean {'true' if value else 'false'}"
+    if isinstance(value, str):
+        return f"the string {shown(value)}"
+    if isinstance(value, (int, float)):
+        return f"the number {shown(value)}"
+    if isinstance(value, (list, tuple)):
+        return f"the list {shown(list(value))}"
+    if isinstance(value, dict):
+        return f"the table {shown(value)}"
+    if isinstance(value, (datetime.date, datetime.time)):
+        return f"the date-time {value.isoformat()}"
+    return f"{shown(value)}, of type {type(value).__name__}"
+
+
+def refused_text(value: object, expected: type | tuple[type, ...]) -> str:
+    """A refused value as its error names it: :func:`shown` when it is of the ``expected``
+    type (a wrong value: "got 'normal'", "got -3"), :func:`kind_text` when not (a wrong type:
+    "got the number 1"); a boolean is never of a numeric type here."""
+    numeric = isinstance(value, bool) and not (isinstance(expected, type) and issubclass(expected, bool))
+    return shown(value) if isinstance(value, expected) and not numeric else kind_text(value)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robustloc.errors import ConfigError
+from robustloc.errors import ConfigError, kind_text
 from robustloc.graphs.mission import MAX_BEARING_BOUND_DEG, MAX_HEADING_BOUND_DEG, MISSIONS, MissionModel
 
 #: a scenario file's keys that describe the truth (and the run length): never the service's
@@ -118,13 +118,15 @@ def _range_text(lo: float, lo_ok: bool, hi: float, hi_ok: bool, unit: str) -> st
 
 def check_numeric_keys(values, where: str) -> None:
     """ConfigError ``"<where>: <key> must be in (0, 180] deg, got 400"`` for the first numeric
-    scenario key of ``values`` (a mapping) outside :data:`NUMERIC_KEYS`; keys absent are fine."""
+    scenario key of ``values`` (a mapping) outside :data:`NUMERIC_KEYS`, ``"<where>: <key>
+    must be a number, got the string '1'"`` for one that is no number; keys absent are fine."""
     for key, (lo, lo_ok, hi, hi_ok, unit) in NUMERIC_KEYS.items():
         if key not in values:
             continue
         v = values[key]
-        finite = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        ok = (finite and (v >= lo if lo_ok else v > lo) and (v <= hi if hi_ok else v < hi))
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(f"{where}: {key} must be a number, got {kind_text(v)}")
+        ok = math.isfinite(v) and (v >= lo if lo_ok else v > lo) and (v <= hi if hi_ok else v < hi)
         if not ok:
             raise ConfigError(f"{where}: {key} must be {_range_text(lo, lo_ok, hi, hi_ok, unit)}, got {v!r}")
 

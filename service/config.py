@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from robustloc.bridges import keys
-from robustloc.errors import ConfigError, InputError, shown
+from robustloc.errors import ConfigError, InputError, kind_text, shown
 from robustloc.graphs.mission import MissionModel
 from robustloc.graphs.planner import REFINE_SCORED
 from robustloc.graphs.records import BEARING_STD_MAX, COVARIANCE_SCALES, EstimatorConfig
@@ -81,6 +81,8 @@ ZENOH_KEYS = ("mode", "listen", "connect", "config_file", "multicast_scouting")
 # what the graph is built with: journaled at start (with the scenario's resolved mission
 # model, ServiceConfig.estimator_dict), so a replay and a restart rebuild the same graph
 ESTIMATOR_KEYS = ("estimator", "lag", "scenario", "covariance_scale")
+#: the type of every entry of a list setting (its values checked after: vehicle ids, locators)
+LIST_ITEMS = {"vehicles": int, "zenoh_listen": str, "zenoh_connect": str}
 #: ServiceConfig fields that are not settings (no TOML key, no flag, not in to_dict)
 NOT_SETTINGS = ("warnings", "mission_model")
 
@@ -210,23 +212,29 @@ def _coerce(name: str, value: Any) -> Any:
     default = getattr(ServiceConfig, name, None) if name not in NOT_SETTINGS else ()
     if isinstance(default, bool):
         if not isinstance(value, bool):
-            raise ConfigError(f"{name} must be true or false, got {shown(value)}")
+            raise ConfigError(f"{name} must be true or false, got {kind_text(value)}")
         return value
     if isinstance(default, int):
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{name} must be an integer, got {shown(value)}")
+            raise ConfigError(f"{name} must be an integer, got {kind_text(value)}")
         return value
     if isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{name} must be a number, got {shown(value)}")
+            raise ConfigError(f"{name} must be a number, got {kind_text(value)}")
         return float(value) + 0.0   # -0.0 is 0.0 (shown and journaled as such)
     if isinstance(default, str):
         if not isinstance(value, str):
-            raise ConfigError(f"{name} must be a string, got {shown(value)}")
+            raise ConfigError(f"{name} must be a string, got {kind_text(value)}")
         return value
     if isinstance(default, tuple):
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{name} must be a list, got {shown(value)}")
+            raise ConfigError(f"{name} must be a list, got {kind_text(value)}")
+        item = LIST_ITEMS.get(name)
+        for i, v in enumerate(value):
+            if item is int and (isinstance(v, bool) or not isinstance(v, int)):
+                raise ConfigError(f"{name}[{i}] must be an integer, got {kind_text(v)}")
+            if item is str and not isinstance(v, str):
+                raise ConfigError(f"{name}[{i}] must be a string, got {kind_text(v)}")
         return tuple(value)
     return value
 

@@ -44,7 +44,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from robustloc.errors import ConfigError
+from robustloc.errors import ConfigError, refused_text
 from robustloc.graphs.planner import kernel_loaded
 from robustloc.graphs.records import COVARIANCE_SCALES
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult, RunSpec, simulate_run
@@ -94,11 +94,12 @@ class CompareConfig:
         for name, lo in (("runs", 1), ("steps", 3), ("jobs", 1), ("candidates", 3)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                raise ConfigError(f"{name} must be an integer >= {lo}{why.get(name, '')}, got {v!r}")
+                raise ConfigError(f"{name} must be an integer >= {lo}{why.get(name, '')}, "
+                                  f"got {refused_text(v, (int, float))}")
             if name in MAX_ARGS and v > MAX_ARGS[name]:
                 raise ConfigError(f"{name} must be at most {MAX_ARGS[name]}, got {v!r}: {MAX_WHY[name]}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+            raise ConfigError(f"seed must be a non-negative integer, got {refused_text(self.seed, (int, float))}")
         if self.estimator not in ESTIMATORS:
             raise ConfigError(f"unknown estimator {self.estimator!r}; use graph or implicit")
         if self.covariance_scale not in COVARIANCE_SCALES:

@@ -35,7 +35,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from robustloc.errors import ConfigError
+from robustloc.errors import ConfigError, kind_text, refused_text
 from robustloc.scenario_files import read_toml
 from robustloc.sim.compare import (
     DEFAULT_CANDIDATES,
@@ -114,11 +114,13 @@ def load_grid(path: str | Path, overrides: dict | None = None) -> Grid:
         raise ConfigError(f"grid file {path}: {exc}") from None
     names = data.get("scenarios")
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
-        raise ConfigError(f"grid file {path}: scenarios must be a non-empty list of names or .toml paths")
+        raise ConfigError(f"grid file {path}: scenarios must be a non-empty list of names or .toml paths, "
+                          f"got {kind_text(names)}")
     strategies = data.get("strategies")
     if not isinstance(strategies, list) or not strategies or not all(isinstance(n, str) and n.strip()
                                                                      for n in strategies):
-        raise ConfigError(f"grid file {path}: strategies must be a non-empty list of rule names")
+        raise ConfigError(f"grid file {path}: strategies must be a non-empty list of rule names, "
+                          f"got {kind_text(strategies)}")
     scenarios = []
     for n in names:
         where = str(path.parent / n) if n.endswith(".toml") else n
@@ -138,14 +140,15 @@ def load_grid(path: str | Path, overrides: dict | None = None) -> Grid:
                               f"folder {scn.name!r}: give one of them another name")
     estimator = data.get("estimator", "graph")
     if estimator not in ESTIMATORS:
-        raise ConfigError(f"grid file {path}: estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
+        raise ConfigError(f"grid file {path}: estimator must be one of {', '.join(ESTIMATORS)}, "
+                          f"got {refused_text(estimator, str)}")
     guard = data.get("guard", True)
     if not isinstance(guard, bool):
-        raise ConfigError(f"grid file {path}: guard must be true or false")
+        raise ConfigError(f"grid file {path}: guard must be true or false, got {kind_text(guard)}")
     for key in ("runs", "steps", "seed", "candidates"):
         v = data.get(key)
         if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
-            raise ConfigError(f"grid file {path}: {key} must be an integer, got {v!r}")
+            raise ConfigError(f"grid file {path}: {key} must be an integer, got {kind_text(v)}")
     try:
         strategies = named_strategies(",".join(strategies))
         baseline = parse_strategies(data["baseline"])[0] if "baseline" in data else None

@@ -88,7 +88,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robustloc.errors import ConfigError
+from robustloc.errors import ConfigError, kind_text, shown
 from robustloc.graphs.mission import MISSIONS, MissionModel
 from robustloc.graphs.models import BearingNoise
 from robustloc.graphs.records import BEARING_STD_MAX
@@ -111,6 +111,14 @@ def _finite_pair(v) -> bool:
     """Two finite numbers, each within +-MAX_COORDINATE_M (a position, m)."""
     return (isinstance(v, (tuple, list)) and len(v) == 2
             and all(_finite_number(c) and abs(c) <= MAX_COORDINATE_M for c in v))
+
+
+def _pair_shown(v) -> str:
+    """A refused position as its error names it: the list when its coordinates are numbers
+    (of the wrong value), else what it is (:func:`robustloc.errors.kind_text`: "the list
+    ['0', 1]" for a coordinate of the wrong type, "the string '0, 1'")."""
+    numbers = isinstance(v, (tuple, list)) and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)
+    return shown(list(v)) if numbers else kind_text(v)
 
 
 #: what a position must be, for the error messages
@@ -167,11 +175,13 @@ class Scenario(MissionModel):
         for name in ("source", "start"):
             v = getattr(self, name)
             if not _finite_pair(v):
-                raise ConfigError(f"scenario {self.name!r}: {name} must be {_PAIR_TEXT}, got {v!r}")
+                raise ConfigError(f"scenario {self.name!r}: {name} must be {_PAIR_TEXT}, got {_pair_shown(v)}")
             object.__setattr__(self, name, (float(v[0]), float(v[1])))
         if not _finite_number(self.start_heading_deg):
             raise ConfigError(f"scenario {self.name!r}: start_heading_deg must be a finite number")
-        if not isinstance(self.steps, int) or isinstance(self.steps, bool) or not 1 <= self.steps <= MAX_STEPS:
+        if not isinstance(self.steps, (int, float)) or isinstance(self.steps, bool):
+            raise ConfigError(f"scenario {self.name!r}: steps must be an integer, got {kind_text(self.steps)}")
+        if not isinstance(self.steps, int) or not 1 <= self.steps <= MAX_STEPS:
             raise ConfigError(f"scenario {self.name!r}: steps must be an integer in 1..{MAX_STEPS}, got {self.steps!r}")
         _check_start_range(self.source, self.start, f"scenario {self.name!r}: start")
         if not float(self.outlier_burst).is_integer():      # in range already (NUMERIC_KEYS); 8.0 is 8
@@ -188,7 +198,7 @@ class Scenario(MissionModel):
         """``vehicles`` as VehicleStart s (TOML tables or VehicleStart s), ConfigError otherwise."""
         where = f"scenario {self.name!r}: vehicles"
         if not isinstance(self.vehicles, (tuple, list)):
-            raise ConfigError(f"{where} must be a list of tables {_VEHICLE_TABLE}")
+            raise ConfigError(f"{where} must be a list of tables {_VEHICLE_TABLE}, got {kind_text(self.vehicles)}")
         if len(self.vehicles) > MAX_VEHICLES - 1:
             raise ConfigError(f"{where}: at most {MAX_VEHICLES} vehicles in all, got {len(self.vehicles) + 1}")
         out = []
@@ -201,9 +211,9 @@ class Scenario(MissionModel):
                     raise ConfigError(f"{where}: vehicle {n} needs a start = [x, y]")
                 v = VehicleStart(v["start"], v.get("start_heading_deg", 0.0), v.get("compass_bias_deg", 0.0))
             if not isinstance(v, VehicleStart):
-                raise ConfigError(f"{where}: vehicle {n} must be a table {_VEHICLE_TABLE}, got {v!r}")
+                raise ConfigError(f"{where}: vehicle {n} must be a table {_VEHICLE_TABLE}, got {kind_text(v)}")
             if not _finite_pair(v.start):
-                raise ConfigError(f"{where}: vehicle {n}: start must be {_PAIR_TEXT}, got {v.start!r}")
+                raise ConfigError(f"{where}: vehicle {n}: start must be {_PAIR_TEXT}, got {_pair_shown(v.start)}")
             check_numeric_keys({"start_heading_deg": v.start_heading_deg, "compass_bias_deg": v.compass_bias_deg},
                                f"{where}: vehicle {n}")
             start = (float(v.start[0]), float(v.start[1]))

@@ -48,9 +48,9 @@ def test_a_scenario_file_carries_the_bias_per_vehicle_and_the_service_never_read
 
 @pytest.mark.parametrize("text, says", [
     ("compass_bias_deg = 200.0\n", "compass_bias_deg must be in [-180, 180] deg, got 200.0"),
-    ('compass_bias_deg = "2"\n', "compass_bias_deg must be in [-180, 180] deg, got '2'"),
+    ('compass_bias_deg = "2"\n', "compass_bias_deg must be a number, got the string '2'"),
     ("compass_bias_deg = nan\n", "compass_bias_deg must be in [-180, 180] deg, got nan"),
-    ("compass_bias_deg = true\n", "compass_bias_deg must be in [-180, 180] deg, got True"),
+    ("compass_bias_deg = true\n", "compass_bias_deg must be a number, got the boolean true"),
     ("vehicles = [{start = [1.0, 1.0], compass_bias_deg = -181}]\n",
      "vehicles: vehicle 2: compass_bias_deg must be in [-180, 180] deg, got -181"),
 ])

@@ -60,6 +60,12 @@ def test_tiny_grid_writes_one_table_and_one_figure(tmp_path):
     (TINY.replace('"posterior-d"', '"greedy-d"'), "unknown rule"),
     (TINY.replace("runs = 3", "runs = 0"), "runs must be an integer >= 1"),
     ("strategies = []\nscenarios = [\"paper-2016\"]\n", "strategies must be a non-empty list"),
+    # a value of the wrong type is named as what it is
+    (TINY.replace("runs = 3", 'runs = "3"'), "runs must be an integer, got the string '3'"),
+    (TINY.replace("guard = false", 'guard = "no"'), "guard must be true or false, got the string 'no'"),
+    (TINY.replace('scenarios = ["paper-2016", "student-t"]', 'scenarios = "paper-2016"'),
+     "scenarios must be a non-empty list of names or .toml paths, got the string 'paper-2016'"),
+    (TINY + "estimator = 1\n", "estimator must be one of graph, implicit, got the number 1"),
 ])
 def test_a_bad_grid_file_is_one_line_and_writes_nothing(tmp_path, capsys, text, says):
     (tmp_path / "g.toml").write_text(text)

@@ -52,7 +52,7 @@ def test_the_keys_are_truth_never_the_service_s_and_none_by_default(tmp_path):
     ("bearing_bound_deg = 77.9\nbearing_noise_scale = 2.0\n", "bearing_noise_scale 2 makes the true bearing std 90 deg, above 45 deg"),
     ("bearing_lag_steps = -1\n", "bearing_lag_steps must be in [0, 10] steps, got -1"),
     ("heading_drift_deg = nan\n", "heading_drift_deg must be in [-10, 10] deg a step, got nan"),
-    ("step_scale_error = true\n", "step_scale_error must be in [-0.5, 0.5], got True"),
+    ("step_scale_error = true\n", "step_scale_error must be a number, got the boolean true"),
 ])
 def test_a_bad_value_is_one_line_naming_the_key(tmp_path, text, message):
     path = tmp_path / "bad.toml"
