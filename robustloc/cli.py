@@ -42,10 +42,9 @@ COMMAND_MODULES = (
         "router": "a Zenoh router (zenohd's runtime, for hosts without zenohd)",
         "view": "live view in Foxglove of a running service (subscribes over Zenoh)",
         "replay": "recompute the estimates of a journal offline and print them"}),
-    CommandModule("robustloc.sim.cli", {"sim": "run the SITL rover (MAVLink 2, ArduPilot Rover behaviour)"},
-                  "demo", ("cv2",)),
+    CommandModule("robustloc.sim.cli", {"sim": "run the SITL rover (MAVLink 2, ArduPilot Rover behaviour)"}),
     CommandModule("robustloc.sim.compare", {"compare": "Monte Carlo comparison of design criteria (paper Fig. 1)"},
-                  "demo", ("tqdm", "cv2")),
+                  "demo", ("tqdm",)),
     CommandModule("robustloc.bridges.cli", {"bridge": "wire-format bridges (MAVLink UDP/TCP router, camera -> "
                                                       "bearing)"}),
     CommandModule("robustloc.client", {"client": "talk to a running service over Zenoh: status, estimate, watch, "

@@ -87,6 +87,11 @@ def run(args: argparse.Namespace) -> int:
         keys.check_vehicle_id(args.vehicle, "--vehicle")
     except InputError as exc:
         raise ConfigError(str(exc)) from exc
+    if args.camera:   # the camera's frames are OpenCV's (the vision extra); nothing else of sim needs it
+        try:
+            import robustloc.bridges.frames  # noqa: F401
+        except ModuleNotFoundError as exc:
+            raise ConfigError(f"sim --camera needs {exc.name}: pip install 'robustloc[vision]'") from exc
     config = SitlConfig(vehicle=args.vehicle, seed=args.seed, lockstep=args.lockstep, tick_us=LOCKSTEP_TICK_US,
                         udp=tuple(args.udp), prefix=args.prefix, camera=args.camera, params=tuple(args.param),
                         bearing_key=args.bearing_key, goniometer=args.goniometer)

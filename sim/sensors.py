@@ -36,11 +36,9 @@ from typing import Any
 import numpy as np
 
 from robustloc.bridges.camera import Equirectangular360
-from robustloc.bridges.frames import FrameMeta, encode_frame
 from robustloc.bridges.messages import MIN_SIGMA, Bearing
 from robustloc.errors import InputError
 from robustloc.graphs.models import BearingNoise, azimuth, wrap_angle
-from robustloc.sim.render import render_frame
 
 logger = logging.getLogger(__name__)
 
@@ -198,6 +196,11 @@ class CameraSensor:
 
     def __init__(self, source, frame: str, rng: np.random.Generator, model: Any = None,
                  compass: Compass = Compass(), errors: SensorErrors = SensorErrors()) -> None:
+        # OpenCV's modules only once a camera is made: the goniometer, and so the comparison, needs none
+        from robustloc.bridges.frames import FrameMeta, encode_frame
+        from robustloc.sim.render import render_frame
+
+        self._frame_meta, self._encode, self._render = FrameMeta, encode_frame, render_frame
         self.model = model if model is not None else Equirectangular360()
         self.goniometer = Goniometer(source, frame, rng, compass, errors)
         self._rng = rng
@@ -206,7 +209,7 @@ class CameraSensor:
                 reported_heading: float | None = None) -> tuple[BearingReading, bytes]:
         """(the reading the picture shows, encoded frame bytes) at the true pose."""
         reading = self.goniometer.measure(vehicle, time, position, heading, noise)
-        image = render_frame(reading.azimuth, self.model, self._rng)
-        meta = FrameMeta(time=float(time), vehicle=vehicle, camera=self.model, frame=reading.frame,
-                         heading=None if reported_heading is None else float(reported_heading), seq=reading.seq)
-        return reading, encode_frame(image, meta)
+        image = self._render(reading.azimuth, self.model, self._rng)
+        meta = self._frame_meta(time=float(time), vehicle=vehicle, camera=self.model, frame=reading.frame,
+                                heading=None if reported_heading is None else float(reported_heading), seq=reading.seq)
+        return reading, self._encode(image, meta)

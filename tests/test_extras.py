@@ -57,8 +57,8 @@ def test_base_dependencies_are_the_daemons_and_the_extras_hold_the_rest():
 
 
 def test_without_the_extras_the_service_runs_and_the_rest_says_what_to_install(tmp_path):
-    refused = {("demo", "--steps", "3", "--out", "out"): "demo", ("sim", "--vehicle", "2"): "demo",
-               ("bridge", "vision", "--vehicle", "1"): "vision",
+    refused = {("demo", "--steps", "3", "--out", "out"): "demo", ("sim", "--camera", "--vehicle", "2"): "vision",
+               ("compare", "--runs", "2", "--out", "out"): "demo", ("bridge", "vision", "--vehicle", "1"): "vision",
                ("serve", "--journal", "j.db", "--foxglove", "0"): "foxglove"}
     (code, helped, _), (pcode, printed, perr), *rest = lean(["--help"], ["serve", "--print-config"],
                                                            *map(list, refused), cwd=tmp_path)
@@ -83,3 +83,12 @@ def test_robustloc_help_lists_as_not_installed_exactly_the_commands_that_say_so(
     listed = {line.split()[0] for line in helped.splitlines() if "(not installed: " in line}
     refused = {c for c, (code, _out, err) in zip(commands, ran) if code == 1 and "pip install" in err}
     assert listed == refused, (missing, listed, refused)
+
+
+def test_a_comparison_runs_without_opencv(tmp_path):
+    """A comparison never uses a camera: without OpenCV (the vision extra) it runs and writes
+    its files; only the camera's commands (sim --camera, bridge vision) say to install it."""
+    (code, out, err), = lean(["compare", "--runs", "2", "--steps", "3", "--strategies", "identification-d,straight",
+                              "--no-figures", "--quiet", "--out", "out"], cwd=tmp_path, missing=("cv2",))
+    assert code == 0, err
+    assert {"runs.csv", "summary.json", "summary.md"} <= {p.name for p in (tmp_path / "out").iterdir()}

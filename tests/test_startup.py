@@ -55,3 +55,13 @@ def test_the_service_still_loads_its_dependencies_before_it_runs():
     assert code == 0
     assert {"gtsam", "numpy", "pymavlink", "zenoh"} <= top
     assert not top & {"cv2", "matplotlib", "tqdm"}
+
+
+def test_a_comparison_loads_no_opencv():
+    """``robustloc compare`` loads what its runs use (GTSAM, numpy, tqdm) when its command line
+    is parsed, and not OpenCV: no comparison uses a camera (sim.sensors imports the frame
+    codec only when a CameraSensor is made)."""
+    code, top = imported("compare", "--help")
+    assert code == 0
+    assert {"gtsam", "numpy", "tqdm"} <= top
+    assert not top & {"cv2", "matplotlib"}
