@@ -52,8 +52,8 @@ from robustloc.sim.compare import (
     named_strategies,
     stale_outputs,
 )
-from robustloc.sim.report import (ALPHA, AWARE_FAMILIES, REFERENCE, THIRTY_PERCENT, error_decimals, runs_text,
-                                  thirty_percent_claim, too_few_runs)
+from robustloc.sim.report import (ALPHA, AWARE_FAMILIES, REFERENCE, THIRTY_PERCENT, error_decimals, length_scale,
+                                  runs_text, thirty_percent_claim, too_few_runs)
 from robustloc.sim.scenarios import Scenario, check_folder_name, load_scenario
 from robustloc.sim.stats import min_runs_for_significance
 from robustloc.sim.strategies import family, parse_strategies
@@ -259,8 +259,9 @@ def grid_markdown(result: dict, command: str) -> str:
         for s in strategies:
             c = cells[s]
             if c["ratio"] is None:
-                # three significant digits (at least 4 decimals): a 5 cm geometry's 0.000502 m was 0.0005
-                nd = error_decimals([c["median_error"]], 1.0)
+                # three significant digits (at least the scenario's scale's decimals, sim.report.metre_decimals):
+                # a 5 cm geometry's 0.000502 m was 0.0005
+                nd = error_decimals([c["median_error"]], result.get("length_scale", {}).get(scn, 1.0))
                 txt = f"{'baseline, ' if s == baseline else ''}{_f(c['median_error'], nd)} m"
             else:
                 txt = f"{_f(c['ratio'])} [{_f(c['ratio_ci'][0])}, {_f(c['ratio_ci'][1])}]"
@@ -324,6 +325,8 @@ def compare_grid(path: str | Path, *, out: str | Path = "out/grid", jobs: int = 
     result = {"strategies": list(grid.strategies), "baseline": grid.baseline, "runs": grid.runs, "seed": grid.seed,
               "estimator": grid.estimator, "guard": grid.guard, "candidates": grid.candidates,
               "steps": {r.summary["scenario"]: r.summary["steps"] for r in results},
+              "length_scale": {r.summary["scenario"]: length_scale(r.summary["initial_range"], r.summary["step"])
+                               for r in results},
               "table": table, "claims": grid_claims(table, grid.baseline, grid.runs)}
     grid_json, grid_md, grid_png = (out / n for n in GRID_FILES)
     grid_json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")

@@ -78,14 +78,29 @@ ERROR_CLAIM_RULES = ("uncertainty-d", "paper-uncertainty-d")
 # Statistics
 # ----------------------------------------------------------------------------------------------
 
+def length_scale(initial_range: float, step: float) -> float:
+    """m: the problem's length scale, the larger of the initial range and the step (m both):
+    the initial range where the source is a step or more away (paper-2016: 1 m); with it
+    nearer (:func:`within_a_step`), the robot's first step takes it about a step from the
+    source, so the bearings are taken from a step's distance and their errors place the
+    source to a fraction of a step, not of the start range. What divergence is judged
+    against and summary.md's lengths are printed to."""
+    return max(initial_range, step)
+
+
+def within_a_step(initial_range: float, step: float) -> bool:
+    """The source starts within a step of the start: the step, not the initial range, sets
+    the scale of the errors (:func:`length_scale`), and the accuracy levels, fractions of the
+    initial range, are not applicable."""
+    return step > initial_range
+
+
 def divergence_threshold(initial_range: float, step: float) -> float:
-    """m: the final error above which a run is divergent, DIVERGENCE_FRACTION x the larger of
-    the initial range and the step (m both). The paper's 0.5 x the initial range where the
-    source is a step or more away (paper-2016: 0.5 m); with it nearer, the robot's first step
-    takes it about a step from the source, so the bearings are taken from a step's distance
-    and their errors place the source to a fraction of a step, not of the start range (near-1um:
-    0.5 x 1 um would call every run divergent that ends 0.2 mm off)."""
-    return DIVERGENCE_FRACTION * max(initial_range, step)
+    """m: the final error above which a run is divergent, DIVERGENCE_FRACTION x
+    :func:`length_scale`: the paper's 0.5 x the initial range where the source is a step or
+    more away (paper-2016: 0.5 m), half a step where it is nearer (near-1um: 0.5 x 1 um would
+    call every run divergent that ends 0.2 mm off)."""
+    return DIVERGENCE_FRACTION * length_scale(initial_range, step)
 
 
 def rerun_command(summary: dict, scenario_file: str = "FILE.toml") -> str:
@@ -158,6 +173,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     scn = config.scenario
     initial_range = scn.initial_range   # the vehicles' mean
     threshold = divergence_threshold(initial_range, scn.step)
+    near = within_a_step(initial_range, scn.step)   # the accuracy levels are not applicable
     cps = checkpoints(config.steps)
     data = arrays(results, config.strategies, config.runs, config.steps)
     seconds = {s: [] for s in config.strategies}
@@ -242,10 +258,11 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         entry["steps_to_accuracy"] = {}
         for frac in ACCURACY_LEVELS:
             reach = steps_to_accuracy(err, frac * initial_range)
-            entry["steps_to_accuracy"][str(frac)] = {
-                "level": _num(frac * initial_range), "median": _num(np.median(reach)),
-                "ci": _steps_ci(reach, rng),
-                "reached": _num(np.mean(np.isfinite(reach)))}
+            ci = _steps_ci(reach, rng)     # its draws taken either way, so later intervals keep theirs
+            entry["steps_to_accuracy"][str(frac)] = {"level": _num(frac * initial_range)} | (
+                {"applicable": True, "median": _num(np.median(reach)), "ci": ci,
+                 "reached": _num(np.mean(np.isfinite(reach)))} if not near else
+                {"applicable": False, "median": None, "ci": None, "reached": None})
         per[s] = entry
     baseline = getattr(config, "baseline", REFERENCE)
     baseline = baseline if baseline in data else None       # the one actually paired against, or none
@@ -579,6 +596,13 @@ def _f(v, nd=4):
     return "–" if v is None else f"{v:.{nd}f}"
 
 
+def _g3(v: float) -> str:
+    """A length (m) of summary.md's prose to three significant digits, without an exponent
+    from 1000 m up (1700 m, not 1.7e+03 m)."""
+    text = f"{v:.3g}"
+    return f"{v:.0f}" if "e+" in text else text
+
+
 def _ci(v, ci, nd=4):
     """A value and its CI: [–, –] when there is none (both ends null), and an end the runs
     cannot bound (null beside a finite end in summary.json: an infinite end, a 95th
@@ -590,12 +614,15 @@ def _ci(v, ci, nd=4):
 
 
 def metre_decimals(scale: float) -> int:
-    """Decimals of a distance (m) in a geometry of ``scale`` m (the initial range): 4 from
-    0.1 m up, one more per decade below, so an error of a tenth of the range keeps three
-    significant digits (a source 1 mm away printed its errors as 0.0002 [0.0000, 0.0004])."""
+    """Decimals of a distance (m) in a geometry of ``scale`` m (:func:`length_scale`): 4 from
+    0.1 m to 10 m, one more per decade below, so an error of a tenth of the scale keeps three
+    significant digits (a source 1 mm away printed its errors as 0.0002 [0.0000, 0.0004]), and
+    one fewer per decade above, none from 10 km, so it keeps four (a 1.7 km range printed its
+    errors as 1234.5678 m: 123.4 m now, 1234.6 m at worst)."""
     if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
         return 4
-    return max(4, 3 - math.floor(math.log10(scale)))
+    decade = math.floor(math.log10(scale))
+    return 3 - decade if decade < -1 else max(0, 4 - max(decade, 0))
 
 
 #: the most decimals a table of errors prints (0.1 nm)
@@ -603,8 +630,8 @@ MAX_METRE_DECIMALS = 10
 
 
 def error_decimals(values, scale: float) -> int:
-    """Decimals of one cell of summary.md's errors (m; a value and its CI, or one value):
-    :func:`metre_decimals` of ``scale`` (the initial range), or more where the cell's
+    """Decimals of one cell of summary.md's lengths (m; a value and its CI, or one value):
+    :func:`metre_decimals` of ``scale`` (:func:`length_scale`), or more where the cell's
     smallest non-zero value needs them for three significant digits (at most
     :data:`MAX_METRE_DECIMALS`). Per cell, not per table: paper-2016's adaptive-d ends near
     0.6 mm, which the range's 4 decimals printed as 0.0006 [0.0006, 0.0007], and its 6
@@ -648,7 +675,10 @@ def _steps_ci(reach, rng) -> list | None:
 
 
 def _steps_cell(entry: dict, steps: int) -> str:
-    """summary.md's cell of steps to reach a level: the median [CI] ("> steps": not reached)."""
+    """summary.md's cell of steps to reach a level: the median [CI] ("> steps": not reached;
+    "n/a": the level is not applicable, :func:`within_a_step`)."""
+    if entry.get("applicable") is False:
+        return "n/a"
     median = _steps(entry["median"], steps)
     if entry["ci"] is None:
         return f"{median} [–, –]"
@@ -748,10 +778,10 @@ def markdown(summary: dict, command: str) -> str:
              (f"Measured wall time {summary['wall_seconds']:.1f} s with {summary['jobs']} job(s) on "
               f"{summary['machine']} (1-min load average {summary['load_average_1min_at_end']} at the end; "
               f"CPU time of the runs {summary['cpu_seconds']:.1f} s)."), "",
-             (f"Errors in m (initial range {summary['initial_range']:.3g} m). Divergent = final error > "
-              f"{summary['divergence_threshold']:.3g} m"
+             (f"Errors in m (initial range {_g3(summary['initial_range'])} m). Divergent = final error > "
+              f"{_g3(summary['divergence_threshold'])} m"
               + (f" ({DIVERGENCE_FRACTION:g} x the step, {summary['step']:g} m: the source is within a step of the start)"
-                 if summary["step"] > summary["initial_range"] else "")
+                 if within_a_step(summary["initial_range"], summary["step"]) else "")
               + " or no estimate. Brackets: 95 % CI over runs (a median's and a 95th "
               "percentile's the order-statistic one, distribution-free; a mean's the studentized bootstrap)"
               + (f" (none, –, with fewer than {MIN_CI_RUNS} runs: the range of n runs covers their median with "
@@ -763,7 +793,7 @@ def markdown(summary: dict, command: str) -> str:
              f"| divergent | final dist / initial | RMSE/√trCRLB known positions{bound_tag} "
              f"| RMSE/√trCRLB graph at truth{bound_tag} | NEES (2 ideal) | NEES test | bearing residual (1 ideal) | s/run |",
              "|---|" + "---|" * (len(cps) + 10)]
-    scale = summary["initial_range"]
+    scale = length_scale(summary["initial_range"], summary["step"])
     for s, e in per.items():
         med = [_metres(e["median_error"][c], e["median_error_ci"][c], scale) for c in cps]
         # the mean is over the runs with an estimate (the median ranks the others the worst): say how many
@@ -804,7 +834,7 @@ def markdown(summary: dict, command: str) -> str:
                    "add it to --strategies or name one of them with --baseline.")]
     if paired:
         levels = summary["accuracy_levels"]
-        lvl = [f"{per[paired[0]]['steps_to_accuracy'][str(a)]['level']:.3g} m" for a in levels]
+        lvl = [f"{_g3(per[paired[0]]['steps_to_accuracy'][str(a)]['level'])} m" for a in levels]
         lines += ["", f"## Paired against {baseline}", "",
                   (f"Each run gives a pair (strategy, {baseline}) under the same noise. Ratio = the per-run error "
                    f"ratio e / e({baseline}) (a run without an estimate has an infinite error); its median over "
@@ -815,7 +845,12 @@ def markdown(summary: dict, command: str) -> str:
                                                  if len(paired) > 1 else "one strategy, nothing to adjust for. ") +
                    f"Verdict: **lower** / **higher** only when the CI excludes 1 *and* p (Holm) < {summary['alpha']}; "
                    "otherwise *not significant*. Steps to reach = median first step from which the error stays at "
-                   "or below the level (95 % CI; > steps: not reached by the median run)."), "",
+                   "or below the level (95 % CI; > steps: not reached by the median run)"
+                   + (f"; not applicable (n/a) here: the source is within a step of the start, so the first step "
+                      f"alone sets the errors' scale, a fraction of the step ({summary['step']:g} m), not of the "
+                      "initial range the levels are fractions of" if within_a_step(summary["initial_range"],
+                                                                                   summary["step"]) else "")
+                   + "."), "",
                   *_no_verdict_possible(summary["runs"], len(paired), summary["alpha"]),
                   "| strategy | " + " | ".join(f"ratio @{c}" for c in cps[:-1]) + f" | ratio @{last} [CI] "
                   f"| difference @{last}, m [CI] | win @{last} [CI] | p (Holm) @{last} | verdict @{last} | "
@@ -992,7 +1027,7 @@ def seeds_markdown(summaries: list[dict], command: str) -> str:
              "|---|" + "---|" * (2 * len(seeds) + 1)]
     for name in [n for n in first["strategies"] if all(n in x["strategies"] for x in summaries)]:
         med = [x["strategies"][name]["median_error"][last] for x in summaries]
-        cells = [_metres(m, x["strategies"][name]["median_error_ci"][last], x["initial_range"])
+        cells = [_metres(m, x["strategies"][name]["median_error_ci"][last], length_scale(x["initial_range"], x["step"]))
                  for m, x in zip(med, summaries)]
         ok = [m for m in med if m]
         cells.append(_f(max(ok) / min(ok), 2) if len(ok) == len(med) else "–")
