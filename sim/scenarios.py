@@ -47,7 +47,8 @@ arrival tolerance (:meth:`Scenario.check_mavlink`); a comparison (no MAVLink) on
 
 Vehicle 1 starts at ``start`` / ``start_heading_deg``; each entry of ``vehicles`` adds the
 next vehicle (2, 3, ...) with its own start (m, finite, off the source), heading and compass
-bias, so a file without ``vehicles`` is a one-robot scenario.
+bias, so a file without ``vehicles`` (or with ``vehicles = []``: no vehicle after the first) is a
+one-robot scenario.
 
 The six keys after ``compass_bias_deg`` (:data:`robustloc.scenario_files.MODEL_ERROR_KEYS`) make
 the world differ from the mission model the estimator is told, one error each, alike for

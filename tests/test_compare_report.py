@@ -907,3 +907,79 @@ def test_the_bearing_residuals_note_says_it_is_the_healths_statistic_on_the_inno
     md = markdown(summary, "cmd")
     assert "the one a service's health shows" in md and "normalised innovation" in md
     assert "can read 2–3 with the std right" not in md
+
+
+@pytest.mark.parametrize("scale, decimals", [(1e-3, 6), (0.05, 5), (0.1, 4), (1.0, 4), (9.99, 4), (10.0, 3),
+                                             (100.0, 2), (1700.0, 1), (1e4, 0), (1e5, 0)])
+def test_a_length_has_the_decimals_of_the_problems_scale(scale, decimals):
+    assert metre_decimals(scale) == decimals
+
+
+def test_the_length_scale_is_the_step_where_the_source_is_within_a_step():
+    from robustloc.sim.report import divergence_threshold, length_scale, within_a_step
+
+    assert length_scale(1.0, 0.01) == 1.0 and not within_a_step(1.0, 0.01) and not within_a_step(1.0, 1.0)
+    assert length_scale(1e-6, 0.01) == 0.01 and within_a_step(1e-6, 0.01)
+    assert divergence_threshold(1e-6, 0.01) == 0.5 * length_scale(1e-6, 0.01)
+
+
+def test_errors_at_kilometre_scale_keep_four_significant_digits_not_four_decimals(tmp_path):
+    """A source 1.7 km away (20 m steps): summary.md printed its errors to 0.1 mm (1234.5678
+    m); every length now takes the decimals of the scale (one for 1-10 km), more only where a
+    cell's smallest value needs them for three significant digits, and the prose's lengths no
+    exponent (1700 m, not 1.7e+03 m)."""
+    scenario = tmp_path / "km.toml"
+    scenario.write_text('name = "km"\nsource = [1500.0, 800.0]\nstep = 20.0\nbearing_bound_deg = 3.0\n')
+    res = compare(str(scenario), runs=6, steps=12, strategies="identification-d,posterior-d", out=tmp_path / "o",
+                  figures=False)
+    md = (tmp_path / "o" / "summary.md").read_text()
+    assert "initial range 1700 m" in md and "final error > 850 m" in md and "e+0" not in md
+    for name, e in res.summary["strategies"].items():
+        row = next(line for line in md.splitlines() if line.startswith(f"| {name} | "))
+        for column, (value, ci) in enumerate([(e["median_error"][c], e["median_error_ci"][c]) for c in ("4", "8", "12")]
+                                             + [(e["mean_error"]["12"], e["mean_error_ci"]["12"])], start=1):
+            cell = row.split(" | ")[column].split(" *(")[0]   # without "(n of N)"
+            printed = re.findall(r"-?\d+\.?\d*", cell)
+            smallest = min(abs(v) for v in [value, *ci] if v)
+            want = max(1, 2 - math.floor(math.log10(smallest)))
+            assert all(len(p.split(".")[1]) == want if "." in p else want == 0 for p in printed), (cell, want)
+            assert [float(p) for p in printed] == pytest.approx([value, *ci], rel=5e-3), (cell, value, ci)
+    diff = next(line for line in md.splitlines() if line.startswith("| posterior-d | ") and "not significant" in line)
+    d = res.summary["strategies"]["posterior-d"]["paired"]["12"]["median_difference"]
+    assert float(diff.split(" | ")[4].split(" ")[0]) == pytest.approx(d, rel=5e-3, abs=0.05)
+
+
+def test_steps_to_reach_are_not_applicable_where_the_source_is_within_a_step_and_nothing_else_moves(tmp_path,
+                                                                                                 monkeypatch):
+    """A source 1 mm away with 1 cm steps: 5 % and 2 % of the initial range (50 and 20 um)
+    say nothing of runs whose errors a step sets; summary.json says ``applicable: false``
+    with null medians, summary.md n/a with the reason. Judged as if the source were a step
+    away (the check patched off), the same runs give the same summary but for those entries:
+    their draws are taken either way."""
+    from robustloc.sim import report
+
+    scenario = tmp_path / "near.toml"
+    scenario.write_text('name = "near"\nsource = [0.0, 0.001]\n')
+    args = dict(runs=6, steps=12, strategies="identification-d,posterior-d", figures=False)
+    near = compare(str(scenario), out=tmp_path / "near", **args).summary
+    md = (tmp_path / "near" / "summary.md").read_text()
+    for e in near["strategies"].values():
+        assert all(v["applicable"] is False and v["median"] is None and v["ci"] is None and v["reached"] is None
+                   for v in e["steps_to_accuracy"].values()), e["steps_to_accuracy"]
+    assert "| identification-d | 1 | 1 | 1 (baseline) | 0 | – | – | – | n/a | n/a |" in md
+    assert "not applicable (n/a) here: the source is within a step of the start" in md
+    monkeypatch.setattr(report, "within_a_step", lambda initial_range, step: False)
+    judged = compare(str(scenario), out=tmp_path / "judged", **args).summary
+    assert (tmp_path / "near" / "runs.csv").read_bytes() == (tmp_path / "judged" / "runs.csv").read_bytes()
+    for e in judged["strategies"].values():
+        assert all(v["applicable"] is True and v["reached"] is not None for v in e["steps_to_accuracy"].values())
+    timing = ("wall_seconds", "cpu_seconds", "load_average_1min_at_end", "runtime_per_run_s", "cpu_per_run_s",
+              "steps_to_accuracy")
+
+    def without(d):
+        return {k: without(v) if isinstance(v, dict) else v for k, v in d.items() if k not in timing}
+
+    assert without(near) == without(judged)
+    paper = compare("paper-2016", out=tmp_path / "paper", **args).summary
+    assert all(v["applicable"] is True for v in paper["strategies"]["posterior-d"]["steps_to_accuracy"].values())
+    assert "n/a" not in (tmp_path / "paper" / "summary.md").read_text()

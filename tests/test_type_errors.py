@@ -166,3 +166,12 @@ def test_a_live_change_of_the_wrong_type_is_refused_as_such_counted_and_changes_
     finally:
         pair.b.close()
         pair.a.close()
+
+
+def test_an_empty_vehicles_list_is_the_one_robot_scenario(tmp_path):
+    """``vehicles`` lists vehicles 2..N, so an empty list adds none: the scenario without the
+    key (docs/configuration.md), not an error."""
+    (tmp_path / "s.toml").write_text('source = [0.0, 1.0]\n')
+    (tmp_path / "empty.toml").write_text('name = "s"\nsource = [0.0, 1.0]\nvehicles = []\n')
+    one, empty = load_scenario(tmp_path / "s.toml"), load_scenario(tmp_path / "empty.toml")
+    assert empty == one and empty.n_vehicles == 1 and "vehicles" not in empty.file_keys()
