@@ -35,7 +35,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from robustloc.errors import ConfigError
+from robustloc.errors import ConfigError, kind_text, refused_text
 from robustloc.scenario_files import read_toml
 from robustloc.sim.compare import (
     DEFAULT_CANDIDATES,
@@ -52,8 +52,8 @@ from robustloc.sim.compare import (
     named_strategies,
     stale_outputs,
 )
-from robustloc.sim.report import (ALPHA, AWARE_FAMILIES, REFERENCE, THIRTY_PERCENT, error_decimals, runs_text,
-                                  thirty_percent_claim, too_few_runs)
+from robustloc.sim.report import (ALPHA, AWARE_FAMILIES, REFERENCE, THIRTY_PERCENT, error_decimals, length_scale,
+                                  runs_text, thirty_percent_claim, too_few_runs)
 from robustloc.sim.scenarios import Scenario, check_folder_name, load_scenario
 from robustloc.sim.stats import min_runs_for_significance
 from robustloc.sim.strategies import family, parse_strategies
@@ -114,11 +114,13 @@ def load_grid(path: str | Path, overrides: dict | None = None) -> Grid:
         raise ConfigError(f"grid file {path}: {exc}") from None
     names = data.get("scenarios")
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
-        raise ConfigError(f"grid file {path}: scenarios must be a non-empty list of names or .toml paths")
+        raise ConfigError(f"grid file {path}: scenarios must be a non-empty list of names or .toml paths, "
+                          f"got {kind_text(names)}")
     strategies = data.get("strategies")
     if not isinstance(strategies, list) or not strategies or not all(isinstance(n, str) and n.strip()
                                                                      for n in strategies):
-        raise ConfigError(f"grid file {path}: strategies must be a non-empty list of rule names")
+        raise ConfigError(f"grid file {path}: strategies must be a non-empty list of rule names, "
+                          f"got {kind_text(strategies)}")
     scenarios = []
     for n in names:
         where = str(path.parent / n) if n.endswith(".toml") else n
@@ -138,14 +140,15 @@ def load_grid(path: str | Path, overrides: dict | None = None) -> Grid:
                               f"folder {scn.name!r}: give one of them another name")
     estimator = data.get("estimator", "graph")
     if estimator not in ESTIMATORS:
-        raise ConfigError(f"grid file {path}: estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
+        raise ConfigError(f"grid file {path}: estimator must be one of {', '.join(ESTIMATORS)}, "
+                          f"got {refused_text(estimator, str)}")
     guard = data.get("guard", True)
     if not isinstance(guard, bool):
-        raise ConfigError(f"grid file {path}: guard must be true or false")
+        raise ConfigError(f"grid file {path}: guard must be true or false, got {kind_text(guard)}")
     for key in ("runs", "steps", "seed", "candidates"):
         v = data.get(key)
         if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
-            raise ConfigError(f"grid file {path}: {key} must be an integer, got {v!r}")
+            raise ConfigError(f"grid file {path}: {key} must be an integer, got {kind_text(v)}")
     try:
         strategies = named_strategies(",".join(strategies))
         baseline = parse_strategies(data["baseline"])[0] if "baseline" in data else None
@@ -256,8 +259,9 @@ def grid_markdown(result: dict, command: str) -> str:
         for s in strategies:
             c = cells[s]
             if c["ratio"] is None:
-                # three significant digits (at least 4 decimals): a 5 cm geometry's 0.000502 m was 0.0005
-                nd = error_decimals([c["median_error"]], 1.0)
+                # three significant digits (at least the scenario's scale's decimals, sim.report.metre_decimals):
+                # a 5 cm geometry's 0.000502 m was 0.0005
+                nd = error_decimals([c["median_error"]], result.get("length_scale", {}).get(scn, 1.0))
                 txt = f"{'baseline, ' if s == baseline else ''}{_f(c['median_error'], nd)} m"
             else:
                 txt = f"{_f(c['ratio'])} [{_f(c['ratio_ci'][0])}, {_f(c['ratio_ci'][1])}]"
@@ -321,6 +325,8 @@ def compare_grid(path: str | Path, *, out: str | Path = "out/grid", jobs: int = 
     result = {"strategies": list(grid.strategies), "baseline": grid.baseline, "runs": grid.runs, "seed": grid.seed,
               "estimator": grid.estimator, "guard": grid.guard, "candidates": grid.candidates,
               "steps": {r.summary["scenario"]: r.summary["steps"] for r in results},
+              "length_scale": {r.summary["scenario"]: length_scale(r.summary["initial_range"], r.summary["step"])
+                               for r in results},
               "table": table, "claims": grid_claims(table, grid.baseline, grid.runs)}
     grid_json, grid_md, grid_png = (out / n for n in GRID_FILES)
     grid_json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
