@@ -51,6 +51,13 @@ _IGNORE_X, _IGNORE_Y, _IGNORE_Z = 1, 2, 4
 _MUST_IGNORE = 8 | 16 | 32 | 64 | 128 | 256 | 1024 | 2048
 _SUPPORTED_FRAMES = (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED, M.MAV_FRAME_BODY_NED,
                      M.MAV_FRAME_BODY_OFFSET_NED)
+#: the frames a command's location may be in (GCS_Common.cpp
+#: mavlink_coordinate_frame_to_location_alt_frame: the global ones), and the farthest altitude
+#: from 0 a Location holds (AP_Common/Location.h LOCATION_ALT_MAX_M)
+_LOCATION_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                    M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+                    M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
+LOCATION_ALT_MAX_M = 83000.0
 #: s wall a reboot keeps the autopilot silent (a real one sends nothing while it boots:
 #: seconds on hardware, the process restart under ArduPilot's SITL)
 BOOT_SECONDS = 2.0
@@ -594,16 +601,7 @@ class Rover(RoverMotion):
             else:
                 result = M.MAV_RESULT_ACCEPTED if self.set_mode(int(p[1])) else M.MAV_RESULT_FAILED
         elif command == M.MAV_CMD_DO_REPOSITION:
-            # ArduPilot: go to (lat, lon) in GUIDED (param2's CHANGE_MODE flag: enter GUIDED first);
-            # COMMAND_INT carries degE7 integers, COMMAND_LONG degrees
-            scale = 1e-7 if msg.get_type() == "COMMAND_INT" else 1.0
-            if not (math.isfinite(p[4]) and math.isfinite(p[5])):
-                result = M.MAV_RESULT_DENIED
-            else:
-                if math.isfinite(p[1]) and int(p[1]) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE:
-                    self.set_mode(Mode.GUIDED)
-                ok = self._guided_goto(telemetry.north_east(p[4] * scale, p[5] * scale, self.origin), wall)
-                result = M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED
+            result = self._reposition(msg, p, wall)
         elif command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             result = M.MAV_RESULT_ACCEPTED if self.set_mode(Mode.RTL) else M.MAV_RESULT_FAILED
         elif command == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
@@ -641,6 +639,31 @@ class Rover(RoverMotion):
                 return
             result = M.MAV_RESULT_FAILED
         self._ack(msg, command, result)
+
+    def _reposition(self, msg: Any, p: list[float], wall: float) -> int:
+        """MAV_CMD_DO_REPOSITION ("fly to here", QGroundControl's go-to) as Rover answers it
+        (Rover/GCS_MAVLink_Rover.cpp handle_command_int_do_reposition, GCS_Common.cpp
+        location_from_command_t and try_command_long_as_command_int): a COMMAND_INT only (as a
+        COMMAND_LONG ArduPilot has no frame for the location: COMMAND_INT_ONLY); outside GUIDED
+        without param2's CHANGE_MODE flag, DENIED; a location that is none (latitude or
+        longitude out of range, both 0, the altitude NaN or beyond 83 km, not a global frame),
+        DENIED, before any mode change; then GUIDED (FAILED if refused), param1 > 0 the speed
+        (m/s, FAILED if the mode does not take it), and the destination (FAILED if refused)."""
+        if msg.get_type() != "COMMAND_INT":
+            return M.MAV_RESULT_COMMAND_INT_ONLY
+        change_mode = math.isfinite(p[1]) and int(p[1]) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+        if self.mode != Mode.GUIDED and not change_mode:
+            return M.MAV_RESULT_DENIED
+        lat_e7, lon_e7 = int(msg.x), int(msg.y)
+        if (abs(lat_e7) > 90 * 10**7 or abs(lon_e7) > 180 * 10**7 or lat_e7 == lon_e7 == 0
+                or not abs(msg.z) <= LOCATION_ALT_MAX_M or msg.frame not in _LOCATION_FRAMES):
+            return M.MAV_RESULT_DENIED
+        target = telemetry.north_east(lat_e7 * 1e-7, lon_e7 * 1e-7, self.origin)
+        if self.mode != Mode.GUIDED and not self.set_mode(Mode.GUIDED):
+            return M.MAV_RESULT_FAILED
+        if p[0] > 0 and not self._change_speed(p[0]):
+            return M.MAV_RESULT_FAILED
+        return M.MAV_RESULT_ACCEPTED if self._guided_goto(target, wall) else M.MAV_RESULT_FAILED
 
     def _on_set_mode(self, msg: Any, wall: float) -> None:
         # legacy SET_MODE: no ack message exists for it; the heartbeat shows the result

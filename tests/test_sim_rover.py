@@ -756,7 +756,7 @@ def test_every_command_long_is_acked_and_never_breaks_the_rover(command, params)
     acks = rec.of("COMMAND_ACK")
     assert len(acks) == 1 and acks[0].command == command
     assert acks[0].result in (M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_FAILED, M.MAV_RESULT_UNSUPPORTED,
-                              M.MAV_RESULT_DENIED)
+                              M.MAV_RESULT_DENIED, M.MAV_RESULT_COMMAND_INT_ONLY)
     assert np.all(np.isfinite(rover.belief)) and not rover.busy
 
 
