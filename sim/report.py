@@ -24,7 +24,8 @@ headings in rad):
   against its own covariance and its chi-square test over runs (``nees_test``:
   :func:`robustloc.sim.stats.nees_test`), the mean over runs of the bearings' final variance
   factor (``bearing_residual_ms``, the check without the truth the service's health makes:
-  ``EstimatorBase.variance_test``, about 1 when the bearings' std is the told one), runtime per run, steps to reach 5 % and 2 % of the initial
+  ``EstimatorBase.variance_test``, about 1 when the bearings' std is the told one; over the
+  ``bearing_residual_runs`` runs that have one), runtime per run, steps to reach 5 % and 2 % of the initial
   range; ``paired``: per checkpoint, the statistics of the per-run error against the
   baseline's in the same run (:func:`robustloc.sim.stats.paired_comparison`: median ratio,
   median difference with their order-statistic CIs, win rate with its exact CI, Wilcoxon signed-rank p, its Holm
@@ -194,7 +195,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
             entry["median_error"][key] = _num(np.median(e_worst))
             entry["median_error_ci"][key] = [_num(v) for v in median_ci(e_worst, rng)]
             entry["mean_error"][key] = _num(np.mean(e_fin)) if e_fin.size else None
-            entry["mean_error_ci"][key] = [_num(v) for v in mean_ci(e_fin, rng)]
+            entry["mean_error_ci"][key] = [_num(v) for v in mean_ci(e_fin, rng, floor=0.0)]
             entry["p95_error"][key] = _num(_p95(e_worst))
             entry["p95_error_ci"][key] = [_num(v) for v in quantile_ci(e_worst, 0.95, rng)]
             entry["missing_estimates"][key] = int(missing.sum())
@@ -203,7 +204,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         entry["divergent_runs"] = int(np.sum(~fin | (np.where(fin, last, 0.0) > threshold)))
         dist = d["distance"][:, -1, :].mean(axis=1)     # per run, the fleet's mean range
         entry["final_distance"] = _num(np.mean(dist))
-        entry["final_distance_ci"] = [_num(v) for v in mean_ci(dist, rng)]
+        entry["final_distance_ci"] = [_num(v) for v in mean_ci(dist, rng, floor=0.0)]
         entry["final_distance_ratio"] = _num(np.mean(dist) / initial_range)
         # RMSE against a bound only over the runs observable at the last step: before that the
         # estimate is a placeholder, not an estimator's output the bound could be about
@@ -223,7 +224,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         nees = d["nees"][:, -1]
         nf = nees[np.isfinite(nees)]
         entry["nees"] = _num(np.mean(nf)) if nf.size else None
-        entry["nees_ci"] = [_num(v) for v in mean_ci(nf, rng)]
+        entry["nees_ci"] = [_num(v) for v in mean_ci(nf, rng, floor=0.0)]
         entry["nees_inside_95"] = _num(np.mean(nf <= CHI2_2_95)) if nf.size else None
         test = nees_test(nees, alpha=ALPHA)
         entry["nees_test"] = {"n": test["n"], "missing": test["missing"], "band": [_num(v) for v in test["band"]],
@@ -231,7 +232,8 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
                               "verdict": test["verdict"]}
         rf = residuals[s][np.isfinite(residuals[s])]     # the truth-free check of the bearing noise model
         entry["bearing_residual_ms"] = _num(np.mean(rf)) if rf.size else None
-        entry["bearing_residual_ms_ci"] = [_num(v) for v in mean_ci(rf, rng)]
+        entry["bearing_residual_ms_ci"] = [_num(v) for v in mean_ci(rf, rng, floor=0.0)]
+        entry["bearing_residual_runs"] = int(rf.size)
         entry["estimator_failures"] = failures[s]
         entry["estimator_exceptions"] = len(crashes[s])
         entry["estimator_exception_examples"] = crashes[s][:3]
@@ -683,6 +685,13 @@ def _model_errors_text(errors) -> str:
             "model is wrong); read NEES and its test as the check of the model. ")
 
 
+def _residual_cell(e: dict, runs: int) -> str:
+    """The bearing residual's mean, with how many runs had one when not all did."""
+    used = e.get("bearing_residual_runs")
+    cell = _f(e.get("bearing_residual_ms"), 2)
+    return cell + ("" if used is None or used in (0, runs) else f" *({used} of {runs})*")
+
+
 def _no_verdict_possible(runs: int, comparisons: int, alpha: float) -> list[str]:
     """summary.md's warning (lines) that no paired verdict can be significant with ``runs``
     runs and Holm over ``comparisons`` strategies; [] when one can."""
@@ -773,7 +782,7 @@ def markdown(summary: dict, command: str) -> str:
                      f"{_metres(e['p95_error'][last], e['p95_error_ci'][last], scale)} | "
                      f"{e['divergent_runs']} | {_f(e['final_distance_ratio'], 3)} | "
                      f"{_bound_cell(e, 'crlb', summary['runs'])} | {_bound_cell(e, 'graph_bound', summary['runs'])} | "
-                     f"{_f(e['nees'], 2)} | {_nees_cell(e.get('nees_test'))} | {_f(e.get('bearing_residual_ms'), 2)} | "
+                     f"{_f(e['nees'], 2)} | {_nees_cell(e.get('nees_test'))} | {_residual_cell(e, summary['runs'])} | "
                      f"{_f(e['runtime_per_run_s'], 3)} |")
     floors = summary.get("model_floors") or []
     if floors:
@@ -886,7 +895,10 @@ def markdown(summary: dict, command: str) -> str:
                "over runs of the bearings' variance factor at the last step, the one a service's health shows "
                "(the check it can make without the truth): the graph estimator's mean squared normalised "
                "innovation, each bearing's residual at the prediction before it was used over its predicted "
-               "variance (the implicit estimator's: its residuals at the estimate); about 1 when the bearings' "
+               "variance (the implicit estimator's: its residuals at the estimate), of the bearings predicted where "
+               "the source's std was at most a tenth of its range (nearer, the azimuth is too far from linear for "
+               "the predicted variance), so a run that ends beside the source or with a poor estimate has none: "
+               "the mean is over the runs with some, *(k of n)*, – when none has; about 1 when the bearings' "
                "std is the one configured, about (true / configured)² when not; a bearing offset, a late stamp "
                "or a heading drift leave it near 1 while NEES grows (docs/science.md, when the model is wrong). "
                + bounds_text(summary.get("bearing_noise")) + ": *known positions*, J = Σ g gᵀ/σ_m² at the "

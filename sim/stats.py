@@ -203,7 +203,7 @@ def median_ci(values, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
 
 
 def mean_ci(values, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
-            min_n: int = MIN_CI_RUNS, level: float = 0.95) -> tuple[float, float]:
+            min_n: int = MIN_CI_RUNS, level: float = 0.95, floor: float = -math.inf) -> tuple[float, float]:
     """The studentized (bootstrap-t) ``level`` CI of a mean: with t* = (mean* - mean) /
     (sd* / sqrt n) over resampled runs, [mean - t*_(1+level)/2 se, mean - t*_(1-level)/2 se],
     se = sd / sqrt n. No interval of a mean has a guaranteed coverage at a finite n (a tail too
@@ -212,7 +212,10 @@ def mean_ci(values, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
     at 10 values it held the mean of a normal in 96 % of data sets and of an exponential in
     94 %, the percentile bootstrap in 91 and 85 % (docs/science.md). The same draws as
     :func:`bootstrap_ci` (nan, nan below ``min_n`` values, the draws still taken); resamples
-    with no spread (t* not finite) are left out; values without spread give the point."""
+    with no spread (t* not finite) are left out; values without spread give the point. The
+    interval is not bound to the values' range: with one far run among few its lower end can
+    fall below anything the quantity takes, so an end below ``floor`` (the least value the
+    quantity can take: 0 for an error, a distance, a NEES) is ``floor``."""
     x = np.asarray(values, dtype=float).ravel()
     if x.size == 0:
         return (math.nan, math.nan)
@@ -234,7 +237,7 @@ def mean_ci(values, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
         return (mean, mean)
     tail = 50.0 * (1.0 - level)
     t_lo, t_hi = np.percentile(t, [tail, 100.0 - tail])
-    return (mean - float(t_hi) * se, mean - float(t_lo) * se)
+    return (max(mean - float(t_hi) * se, floor), max(mean - float(t_lo) * se, floor))
 
 
 def clopper_pearson(successes: int, trials: int, level: float = 0.95) -> tuple[float, float]:

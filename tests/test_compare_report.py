@@ -907,3 +907,31 @@ def test_the_bearing_residuals_note_says_it_is_the_healths_statistic_on_the_inno
     md = markdown(summary, "cmd")
     assert "the one a service's health shows" in md and "normalised innovation" in md
     assert "can read 2–3 with the std right" not in md
+
+
+def test_the_mean_errors_interval_in_the_summary_stays_at_or_above_zero():
+    # two far runs among eight (paper-uncertainty-d's final errors, m, with a source 200 m away):
+    # the studentized interval of the mean error went below 0 m in summary.json and summary.md
+    far = [178.7959594, 5.597170652, 30.69535385, 181.2612193, 6.313323309, 3.078474804, 11.42601055,
+           3.377713479]
+    summary = _synthetic_summary(last_errors={"identification-d": far}, observable={"identification-d": [1] * 8})
+    lo, hi = summary["strategies"]["identification-d"]["mean_error_ci"]["3"]
+    assert lo == 0.0 and hi > np.mean(far)
+    for key in ("final_distance_ci", "nees_ci"):
+        assert summary["strategies"]["identification-d"][key][0] >= 0.0, key
+
+
+def test_the_bearing_residual_says_over_how_many_runs_it_is():
+    # 15 deg Gaussian bearings (robustloc compare --scenario with bearing_bound_deg = 26): rules that park
+    # beside the source predict no bearing where the azimuth is near linear, and their column was "–"
+    # or a mean of a few runs without saying so
+    from robustloc.sim.report import markdown
+
+    summary = _synthetic_summary(last_errors={"identification-d": [0.01] * 6}, observable={"identification-d": [1] * 6})
+    e = summary["strategies"]["identification-d"]
+    assert e["bearing_residual_runs"] == 0 and e["bearing_residual_ms"] is None
+    e["bearing_residual_ms"], e["bearing_residual_runs"] = 1.07, 2
+    md = markdown(summary, "cmd")
+    row = next(line for line in md.splitlines() if line.startswith("| identification-d |"))
+    assert "| 1.07 *(2 of 6)* |" in row
+    assert "the mean is over the runs with some, *(k of n)*, – when none has" in md

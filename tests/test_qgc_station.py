@@ -18,30 +18,39 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from conftest import query_json, wait_until
+from conftest import open_zenoh_pair, query_json, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.autopilot import GUIDED, HOLD
 from robustloc.bridges.geodesy import local_to_geodetic
+from robustloc.bridges.mavlink_link import MavlinkLink
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
 from test_operator_direct_link import station_beside_the_service
 
 STANDS = 3.0   # s the operator's choice must stand: past the arrival timeout and three command retries
 
 
 class QgcStation:
-    """The station's side: its heartbeat thread, and each command as QGroundControl builds it."""
+    """The station's side: its heartbeat thread, and each command as QGroundControl builds it,
+    encoded by ``mav`` and sent by ``send`` (a pymavlink connection's, or a Zenoh link's)."""
 
-    def __init__(self, gcs, origin) -> None:
-        self.gcs, self.origin = gcs, origin
+    def __init__(self, mav, send, origin, acks=None) -> None:
+        self.mav, self._send, self.origin, self._acks = mav, send, origin, acks
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._beat, daemon=True)
         self._thread.start()
 
+    def send(self, msg) -> None:
+        with self._lock:
+            self._send(msg)
+
     def _beat(self) -> None:
-        while not self._stop.is_set():
-            with self._lock:   # QGC: MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, MAV_MODE_MANUAL_ARMED, 0, ACTIVE
-                self.gcs.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, M.MAV_MODE_MANUAL_ARMED, 0,
-                                            M.MAV_STATE_ACTIVE)
+        while not self._stop.is_set():   # QGC: MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, MAV_MODE_MANUAL_ARMED, 0, ACTIVE
+            self.send(self.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, M.MAV_MODE_MANUAL_ARMED, 0,
+                                                M.MAV_STATE_ACTIVE))
             self._stop.wait(1.0)
 
     def close(self) -> None:
@@ -51,30 +60,27 @@ class QgcStation:
     def go_to(self, goal) -> None:
         """QGC's "Go to location" at ``goal`` (m, LOCAL_NED)."""
         lat, lon = local_to_geodetic(goal[0], goal[1], self.origin[0], self.origin[1])
-        with self._lock:
-            self.gcs.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL, M.MAV_CMD_DO_REPOSITION, 0, 0, -1.0,
-                                          M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0.0, math.nan,
-                                          int(round(lat * 1e7)), int(round(lon * 1e7)), self.origin[2])
+        self.send(self.mav.command_int_encode(1, 1, M.MAV_FRAME_GLOBAL, M.MAV_CMD_DO_REPOSITION, 0, 0, -1.0,
+                                              M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0.0, math.nan,
+                                              int(round(lat * 1e7)), int(round(lon * 1e7)), self.origin[2]))
 
     def set_mode(self, mode: int) -> None:
-        with self._lock:
-            self.gcs.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                           int(mode), 0, 0, 0, 0, 0)
+        self.send(self.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                               int(mode), 0, 0, 0, 0, 0))
 
     def arm(self, armed: bool) -> None:
-        with self._lock:
-            self.gcs.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0 if armed else 0.0,
-                                           0, 0, 0, 0, 0, 0)
+        self.send(self.mav.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0 if armed else 0.0,
+                                               0, 0, 0, 0, 0, 0))
 
     def ack(self, command: int, timeout: float = 10.0):
-        return self.gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=timeout,
-                                   condition=f"COMMAND_ACK.command=={command} and COMMAND_ACK.target_system==255")
+        return self._acks.recv_match(type="COMMAND_ACK", blocking=True, timeout=timeout,
+                                     condition=f"COMMAND_ACK.command=={command} and COMMAND_ACK.target_system==255")
 
 
 @contextlib.contextmanager
 def qgc_beside_the_service(tmp_path, **config):
     with station_beside_the_service(tmp_path, station=255, **config) as (svc, sitl, gcs, pair):
-        qgc = QgcStation(gcs, sitl.rover.origin)
+        qgc = QgcStation(gcs.mav, gcs.mav.send, sitl.rover.origin, acks=gcs)
         try:
             yield svc, sitl, qgc, pair
         finally:
@@ -155,3 +161,35 @@ def test_qgc_disarm_pauses_and_its_arm_does_not_hand_back(tmp_path):
         assert reply["ok"], reply
         steps = vs.steps
         assert wait_until(lambda: vs.steps >= steps + 2, 30), "the mission did not go on"
+
+
+def test_qgc_behind_the_services_zenoh_link_is_heard_and_its_go_to_stands(tmp_path):
+    """QGroundControl on the vehicle's Zenoh keys (through ``robustloc bridge udp --endpoint-role
+    gcs``, here a session of its own with the same frames): its DO_REPOSITION itself pauses the
+    vehicle, the reason naming it; the rover gets there and the service sends nothing after."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
+                           arrival_timeout=1.0)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=6, lockstep=False), session=pair.b)
+    try:
+        with Service(config, session=pair.a) as svc, sitl, \
+                MavlinkLink(pair.b, 1, side="gcs", source_system=255, source_component=190) as link:
+            vs, c = svc.core.vehicles[1], svc.core.counters
+            assert wait_until(lambda: vs.steps >= 3, 30), "the mission did not start"
+
+            qgc = QgcStation(link.mav, link.send, sitl.rover.origin)
+            try:
+                here = sitl.state().believed
+                goal = (here[0] + 0.4, here[1] + 0.1)
+                qgc.go_to(goal)
+                assert wait_until(lambda: vs.control == "paused-by-operator", 5), vs.control
+                assert "MAV_CMD_DO_REPOSITION" in vs.control_reason and "255" in vs.control_reason, vs.control_reason
+                assert c["mavlink.other_station_command"] >= 1
+                qgc.go_to(goal)   # one of the service's targets may have crossed it: the next stands
+                assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 15), sitl.state()
+                _stands(svc, lambda: math.dist(sitl.state().believed[:2], goal) < 0.02)
+            finally:
+                qgc.close()
+    finally:
+        pair.b.close()
+        pair.a.close()

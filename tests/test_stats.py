@@ -439,3 +439,18 @@ def test_a_verdict_keeps_its_level_where_the_wilcoxon_test_alone_does_not():
             called[v] += 1
         called["wilcoxon"] += p["wilcoxon_p"] < 0.05
     assert called["lower"] <= 20 and called["higher"] <= 20 and called["wilcoxon"] > 60, called
+
+
+def test_a_mean_ci_never_leaves_what_the_quantity_can_take():
+    # the final errors (m) of paper-uncertainty-d in `robustloc compare --scenario
+    # examples/scenarios/researcher/far-200m.toml --runs 8` (a source 200 m away, step 1 m), two
+    # runs of them divergent: the studentized interval's lower end fell below 0 m; with floor 0
+    # it is 0, the upper end as before
+    e = np.array([178.7959594, 5.597170652, 30.69535385, 181.2612193, 6.313323309, 3.078474804, 11.42601055,
+                  3.377713479])
+    lo, hi = mean_ci(e, np.random.default_rng(5))
+    assert lo < 0.0 < e.mean() < hi
+    assert mean_ci(e, np.random.default_rng(5), floor=0.0) == (0.0, hi)
+    # an end above the floor is left as it was
+    x = np.random.default_rng(3).exponential(size=12)
+    assert mean_ci(x, np.random.default_rng(8), floor=0.0) == mean_ci(x, np.random.default_rng(8))
