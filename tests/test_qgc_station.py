@@ -87,6 +87,15 @@ def qgc_beside_the_service(tmp_path, **config):
             qgc.close()
 
 
+def _journaled(svc, control: str) -> None:
+    """The vehicle's latest control event in the journal (a real SQLite file) is ``control``,
+    within 5 s (the journal's writer may still be at it)."""
+    def latest():
+        events = [e.payload for e in svc.journal.events(("control",)) if e.payload.get("vehicle") == 1]
+        return events[-1] if events else None
+    assert wait_until(lambda: (latest() or {}).get("control") == control, 5), latest()
+
+
 def _stands(svc, check) -> None:
     """Nothing sent by the service for STANDS s while ``check()`` holds."""
     c = svc.core.counters
@@ -114,8 +123,7 @@ def test_qgc_go_to_location_while_the_service_drives_pauses_it_and_stands(tmp_pa
         qgc.go_to(goal)   # one of the service's targets may have crossed it: QGC's next click stands
         assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 15), sitl.state()
         _stands(svc, lambda: math.dist(sitl.state().believed[:2], goal) < 0.02 and sitl.state().mode == GUIDED)
-        kinds = [e.payload.get("control") for e in svc.journal.events(("control",))]
-        assert "paused-by-operator" in kinds, kinds
+        _journaled(svc, "paused-by-operator")
         health = keys.service_queryable("robustloc", "health")
         assert wait_until(lambda: query_json(pair.b, health)["vehicles_paused_by_operator"] == [1], 5)
 
@@ -127,6 +135,7 @@ def test_qgc_hold_then_go_to_location_from_hold_stays_the_operators_until_resume
         ack = qgc.ack(M.MAV_CMD_DO_SET_MODE)
         assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ack
         assert wait_until(lambda: vs.control == "paused-by-operator", 5), vs.control
+        _journaled(svc, "paused-by-operator")
         _stands(svc, lambda: sitl.state().mode == HOLD)
         # "Go to location" from HOLD: QGC's CHANGE_MODE flag puts the rover in GUIDED first
         here = sitl.state().believed
@@ -142,6 +151,7 @@ def test_qgc_hold_then_go_to_location_from_hold_stays_the_operators_until_resume
         steps = vs.steps
         assert wait_until(lambda: vs.steps >= steps + 2, 30), "the mission did not go on"
         assert vs.control == "service"
+        _journaled(svc, "service")
 
 
 def test_qgc_disarm_pauses_and_its_arm_does_not_hand_back(tmp_path):
@@ -151,6 +161,7 @@ def test_qgc_disarm_pauses_and_its_arm_does_not_hand_back(tmp_path):
         ack = qgc.ack(M.MAV_CMD_COMPONENT_ARM_DISARM)
         assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ack
         assert wait_until(lambda: vs.control == "paused-by-operator", 5), vs.control
+        _journaled(svc, "paused-by-operator")
         _stands(svc, lambda: not sitl.state().armed)
         qgc.arm(True)   # the operator arms it again: still the operator's
         ack = qgc.ack(M.MAV_CMD_COMPONENT_ARM_DISARM)
