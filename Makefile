@@ -29,13 +29,14 @@ demo: $(STAMP)
 	$(VENV)/bin/robustloc demo --out out/demo
 
 # the suite on JOBS pytest-xdist workers, each test file on one worker (its fixtures and order
-# kept); most tests wait on real sockets and clocks, so two workers halve it even on two cores.
+# kept); most tests wait on real sockets, clocks and child processes, so three workers on two
+# cores keep the cores busier than two, while one waits (docs/testing.md, "Three workers").
 # The files go out in tests/conftest.py's order (the long few-test files first), not xdist's own.
 # Bytecode is cached (__pycache__/, ignored by git) even where the environment says not to
 # (PYTHONDONTWRITEBYTECODE=1): without it each worker rewrote and compiled every test module
 # again (about 10 s of CPU a worker, 2.5 s from the cache) and each process a test spawns
 # compiled the package again.
-JOBS ?= 2
+JOBS ?= 3
 test: $(STAMP)
 	PYTHONDONTWRITEBYTECODE= $(PY) -m pytest -q -x -n $(JOBS) --dist loadfile --no-loadscope-reorder --durations=15
 
