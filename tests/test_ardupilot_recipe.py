@@ -46,7 +46,7 @@ def test_the_ardupilot_recipe_runs_as_written(tmp_path):
         # 2. the service (listening) and the bridge
         serve = Lines(run(ROBUSTLOC + ["serve", "--scenario", "field-100m", "--vehicle", "1", "--journal", "field.db",
                                        "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--max-steps", "400"],
-                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True).stdout)
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True).stdout)   # its log: a failure's lines
         # the bridge once the service runs, as a person types it after the service's line: the
         # sensor below, started before the service, would have bearings of before the service
         # heard the vehicle, which its publisher's cache hands the service and nothing places
@@ -73,7 +73,7 @@ def test_the_ardupilot_recipe_runs_as_written(tmp_path):
                 except (AssertionError, KeyError):
                     return 0
 
-            assert wait_until(lambda: steps() >= 5, 60), "\n".join(out.lines[-20:])
+            assert wait_until(lambda: steps() >= 5, 60), "\n".join(out.lines[-20:] + ["-- serve:"] + serve.lines[-30:])
             assert query_json(s, mission, {"command": "stop"})["ok"]
             assert out.wait_for("HOLD", 15), "\n".join(out.lines[-20:])   # on_complete, seen by the GCS
             state = query_json(s, keys.service_queryable("robustloc", "state"))
