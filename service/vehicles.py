@@ -1146,6 +1146,8 @@ class VehicleControl:
             return
         if vs.control != Control.SERVICE or self.mission != Mission.RUNNING or vs.phase == Phase.NO_BEARINGS:
             return   # an operator's, no mission, or held until a bearing comes
+        if vs.mode == GUIDED and not self._drained_to_handback(vs, now):
+            return   # armed next, after a target where it is: its newest sample once its frames from before are taken
         if now - vs.last_command_wall < self.config.command_retry:
             return
         vs.last_command_wall = now
@@ -1167,7 +1169,9 @@ class VehicleControl:
         the one it held (the service's from before its operator disarmed it, or the
         operator's) until the service's next target, planned once it is ready, comes. Rover
         takes a GUIDED target while disarmed; this one is the service's (reported, it is its
-        own) and holds it where it is."""
+        own) and holds it where it is. After a hand-back it waits, as the first plan does, for
+        the frames of the vehicle from before it (:meth:`_configure`,
+        :meth:`ServiceCore._drained_to_handback`): a sample decoded late is no longer where it is."""
         if (vs.target is not None and vs.phase in (Phase.MOVING, Phase.AWAITING_BEARING, Phase.COMPLETING)) \
                 or not vs.telemetry or (vs.steps == 0 and vs.reports.last is None):
             return   # its own target (the move, or at it: a target there would make it take another bearing)

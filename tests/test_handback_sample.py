@@ -104,3 +104,75 @@ def test_a_rover_at_rest_behind_an_undecoded_backlog_is_planned_from_where_it_st
         assert math.dist(first.plan.target[:2], rest) == pytest.approx(step, abs=1e-6), said
         assert svc.core.counters["vehicle.handback_waited"] >= 1
         pub.undeclare()
+
+
+class DisarmableRover(Rover):
+    """:class:`Rover` that its operator disarms (``armed``), armed again by the service's
+    MAV_CMD_COMPONENT_ARM_DISARM, and that reports the guided destination it holds, as Rover
+    does (POSITION_TARGET_LOCAL_NED); ``targets``: each guided target it took, (x, y, armed then)."""
+
+    def __init__(self, pair) -> None:
+        self.armed, self.destination, self.targets = True, None, []
+        self.arm_asked = threading.Event()
+        super().__init__(pair)
+        self.link.add_callback(self._on_command)
+
+    def heartbeat(self) -> None:
+        self.link.send(self.link.mav.heartbeat_encode(10, 3, 1 | (128 if self.armed else 0), self.mode, 4))
+
+    def position(self) -> None:
+        super().position()
+        if self.destination is not None:
+            self.link.send(self.link.mav.position_target_local_ned_encode(self.ms(), 1, 3580, *self.destination,
+                                                                           0, 0, 0, 0, 0, 0, 0, 0, 0))
+
+    def _on_command(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "SET_POSITION_TARGET_LOCAL_NED" and self.mode == GUIDED:
+            self.destination = (float(msg.x), float(msg.y))
+            self.targets.append((*self.destination, self.armed))
+        elif kind == "COMMAND_LONG" and msg.command == 400 and msg.param1 == 1:
+            self.armed = True
+            self.arm_asked.set()
+
+
+def test_the_target_where_it_stopped_sent_before_arming_waits_for_the_frames_before_the_hand_back(
+        tmp_path, monkeypatch):
+    """Its operator disarmed it on its way and it came to rest while its samples waited
+    undecoded; the hand-back finds it GUIDED and disarmed. The target where it is, sent before
+    the service arms it (so that it does not drive on to the destination it held), is where it
+    came to rest, the newest of the samples that arrived before the hand-back, as the first
+    plan's start is; not the last decoded one, which armed it would drive back to."""
+    monkeypatch.setattr(worker, "ORDER_WAIT", ORDER_WAIT)
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
+                           heartbeat_timeout=3.0, backlog_grace=GRACE)
+    with held_link_service(config, DisarmableRover) as (svc, consumer, rover, pair):
+        vs = svc.core.vehicles[1]
+        assert wait_until(lambda: vs.link == "ready", 20), vs.link
+        assert query_json(pair.b, MISSION, {"command": "start"})["ok"]
+        pub = pair.b.declare_publisher(keys.bearing("robustloc", 1))
+        pub.put(Bearing(vehicle=1, time=rover.ms() / 1000, azimuth=0.3, frame="world", sigma=0.1).to_bytes())
+        # its first move sent, and its destination reported: a disarmed rover holds one
+        assert wait_until(lambda: rover.targets and vs.reports.last is not None, 20), (rover.targets, vs.phase)
+        rover.armed = False   # its operator disarms it on its way
+        assert wait_until(lambda: vs.control == "paused-by-operator", 10), vs.control
+        stale = (1.0, 0.0)
+        rover.pos = stale
+        assert wait_until(lambda: vs.telemetry and vs.telemetry[-1][1:] == stale and not vs.armed, 10), \
+            list(vs.telemetry)[-2:]
+        _held(svc, consumer, rover)
+        rest = (1.0, 2.0)   # where it came to rest, its samples undecoded
+        rover.pos = rest
+        link = svc.links[1]
+        assert wait_until(lambda: link.backlog["queued"] >= 3, 10), link.backlog
+        sent = len(rover.targets)
+        resume = Request(pair.b, {"command": "resume", "vehicle": 1})
+        assert resume.done.wait(15) and resume.reply["ok"], resume.reply
+        assert resume.reply["mission"]["waited"]["complete"] is False, resume.reply   # cut short
+        consumer.resume()
+        assert rover.arm_asked.wait(20), (vs.link, vs.phase, rover.targets[sent:])
+        stays = [t for t in rover.targets[sent:] if not t[2]]   # taken while disarmed: before the arm
+        assert stays, rover.targets[sent:]
+        assert all(math.dist(t[:2], rest) < 1e-3 for t in stays), (stays, rest)
+        assert svc.core.counters["command.stay"] >= 1
+        pub.undeclare()
