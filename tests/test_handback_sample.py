@@ -46,6 +46,18 @@ class Rover(Autopilot):
         self.link.send(self.link.mav.local_position_ned_encode(self.ms(), *self.pos, 0, 0, 0, 0))
 
 
+def _at_rest_undecoded(svc: Service, rover: Rover, pos: tuple) -> None:
+    """The rover (its service's link thread held) at ``pos`` from now, and one of its samples
+    there arrived, undecoded: every frame it sends after the move (a heartbeat, then the
+    sample) is at ``pos``, and the service's link has those frames decoded or in its inbox."""
+    link = svc.links[1]
+    with rover.quiet():   # no frame of a round begun before the move
+        rover.pos = pos
+        sent = rover.link.stats["sent"]
+    assert wait_until(lambda: link.stats["received"] + link.backlog["queued"] >= sent + 2, 10), \
+        (link.stats, link.backlog, sent)
+
+
 class FirstPlan:
     """The first plan the service publishes once :meth:`arm` was called, with the telemetry
     sample the worker planned it from (read on the worker, as the plan is published)."""
@@ -88,9 +100,7 @@ def test_a_rover_at_rest_behind_an_undecoded_backlog_is_planned_from_where_it_st
         # the service's link thread held: the rover's samples from here are undecoded
         _held(svc, consumer, rover)
         rest = (1.0, 2.0)
-        rover.pos = rest
-        link = svc.links[1]
-        assert wait_until(lambda: link.backlog["queued"] >= 3, 10), link.backlog
+        _at_rest_undecoded(svc, rover, rest)
         first = FirstPlan(svc)
         first.arm()
         resume = Request(pair.b, {"command": "resume", "vehicle": 1})
@@ -162,9 +172,7 @@ def test_the_target_where_it_stopped_sent_before_arming_waits_for_the_frames_bef
             list(vs.telemetry)[-2:]
         _held(svc, consumer, rover)
         rest = (1.0, 2.0)   # where it came to rest, its samples undecoded
-        rover.pos = rest
-        link = svc.links[1]
-        assert wait_until(lambda: link.backlog["queued"] >= 3, 10), link.backlog
+        _at_rest_undecoded(svc, rover, rest)
         sent = len(rover.targets)
         resume = Request(pair.b, {"command": "resume", "vehicle": 1})
         assert resume.done.wait(15) and resume.reply["ok"], resume.reply
