@@ -12,6 +12,7 @@ decoded, a metre and more short of where it stood.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -44,6 +45,27 @@ class Rover(Autopilot):
 
     def position(self) -> None:
         self.link.send(self.link.mav.local_position_ned_encode(self.ms(), *self.pos, 0, 0, 0, 0))
+
+
+@contextlib.contextmanager
+def _running(tmp_path, monkeypatch, rover_class):
+    """A service beside ``rover_class`` (its link thread held later by the test), the mission
+    started and a bearing of the rover's own published, so that a plan needs no wait for its
+    first look; the resume's wait for the frames before it cut short at ORDER_WAIT s. Yields
+    (service, consumer, rover, pair, vehicle state)."""
+    monkeypatch.setattr(worker, "ORDER_WAIT", ORDER_WAIT)   # cut short long before the plan's own bound
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
+                           heartbeat_timeout=3.0, backlog_grace=GRACE)
+    with held_link_service(config, rover_class) as (svc, consumer, rover, pair):
+        vs = svc.core.vehicles[1]
+        assert wait_until(lambda: vs.link == "ready", 20), vs.link
+        assert query_json(pair.b, MISSION, {"command": "start"})["ok"]
+        pub = pair.b.declare_publisher(keys.bearing("robustloc", 1))
+        pub.put(Bearing(vehicle=1, time=rover.ms() / 1000, azimuth=0.3, frame="world", sigma=0.1).to_bytes())
+        try:
+            yield svc, consumer, rover, pair, vs
+        finally:
+            pub.undeclare()
 
 
 def _at_rest_undecoded(svc: Service, rover: Rover, pos: tuple) -> None:
@@ -79,16 +101,8 @@ class FirstPlan:
 
 
 def test_a_rover_at_rest_behind_an_undecoded_backlog_is_planned_from_where_it_stopped(tmp_path, monkeypatch):
-    monkeypatch.setattr(worker, "ORDER_WAIT", ORDER_WAIT)   # cut short long before the plan's own bound
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
-                           heartbeat_timeout=3.0, backlog_grace=GRACE)
-    with held_link_service(config, Rover) as (svc, consumer, rover, pair):
-        vs, step = svc.core.vehicles[1], svc.core._step()
-        assert wait_until(lambda: vs.link == "ready", 20), vs.link
-        assert query_json(pair.b, MISSION, {"command": "start"})["ok"]
-        # a bearing of its own, so that a plan needs no wait for its first look
-        pub = pair.b.declare_publisher(keys.bearing("robustloc", 1))
-        pub.put(Bearing(vehicle=1, time=rover.ms() / 1000, azimuth=0.3, frame="world", sigma=0.1).to_bytes())
+    with _running(tmp_path, monkeypatch, Rover) as (svc, consumer, rover, pair, vs):
+        step = svc.core._step()
         assert wait_until(lambda: vs.bearings_used >= 1, 20), vs.bearings_used
         rover.mode = MANUAL   # the operator takes it, drives it 1 m north, and sets GUIDED
         assert wait_until(lambda: vs.control == "paused-by-operator", 10), vs.control
@@ -113,7 +127,6 @@ def test_a_rover_at_rest_behind_an_undecoded_backlog_is_planned_from_where_it_st
         assert tuple(first.sample[1:]) == rest, said
         assert math.dist(first.plan.target[:2], rest) == pytest.approx(step, abs=1e-6), said
         assert svc.core.counters["vehicle.handback_waited"] >= 1
-        pub.undeclare()
 
 
 class DisarmableRover(Rover):
@@ -153,15 +166,7 @@ def test_the_target_where_it_stopped_sent_before_arming_waits_for_the_frames_bef
     the service arms it (so that it does not drive on to the destination it held), is where it
     came to rest, the newest of the samples that arrived before the hand-back, as the first
     plan's start is; not the last decoded one, which armed it would drive back to."""
-    monkeypatch.setattr(worker, "ORDER_WAIT", ORDER_WAIT)
-    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
-                           heartbeat_timeout=3.0, backlog_grace=GRACE)
-    with held_link_service(config, DisarmableRover) as (svc, consumer, rover, pair):
-        vs = svc.core.vehicles[1]
-        assert wait_until(lambda: vs.link == "ready", 20), vs.link
-        assert query_json(pair.b, MISSION, {"command": "start"})["ok"]
-        pub = pair.b.declare_publisher(keys.bearing("robustloc", 1))
-        pub.put(Bearing(vehicle=1, time=rover.ms() / 1000, azimuth=0.3, frame="world", sigma=0.1).to_bytes())
+    with _running(tmp_path, monkeypatch, DisarmableRover) as (svc, consumer, rover, pair, vs):
         # its first move sent, and its destination reported: a disarmed rover holds one
         assert wait_until(lambda: rover.targets and vs.reports.last is not None, 20), (rover.targets, vs.phase)
         rover.armed = False   # its operator disarms it on its way
@@ -183,4 +188,3 @@ def test_the_target_where_it_stopped_sent_before_arming_waits_for_the_frames_bef
         assert stays, rover.targets[sent:]
         assert all(math.dist(t[:2], rest) < 1e-3 for t in stays), (stays, rest)
         assert svc.core.counters["command.stay"] >= 1
-        pub.undeclare()
