@@ -27,7 +27,6 @@ from robustloc.bridges.messages import Bearing, Plan
 from robustloc.service.config import ServiceConfig
 from robustloc.service import worker
 from robustloc.service.daemon import Service
-from robustloc.sim.scenarios import PRESETS
 
 GRACE = 6.0         # s: backlog_grace, which bounds the first plan's wait after the hand-back
 ORDER_WAIT = 0.5    # s: the resume's own wait for the frames before it (min(ORDER_WAIT, backlog_grace))
