@@ -230,7 +230,12 @@ def test_serve_hook_streams_every_channel_with_payloads_that_decode(tmp_path):
             assert wait_until(lambda: all(view.has_subscriber(t) for t in initial), 10), client.topics()
             report = wait_until(svc.waiting_report, 10)
             view.log_line("warning", report)   # what the serve loop does with it
-            m.pair.b.put(keys.bearing("robustloc", 1), b"{not json")   # refused: diagnostics, and a log line
+            def refused():   # refused: diagnostics, and a log line (a put before b has heard the
+                if svc.core.counters.get("rejected.bearing"):   # service's subscriber has no route: again)
+                    return True
+                m.pair.b.put(keys.bearing("robustloc", 1), b"{not json")
+                return False
+            assert wait_until(refused, 15, interval=0.5), "no bad bearing reached the service"
             m.start_sims()
             assert svc.wait(timeout=60), "mission did not complete"
             assert wait_until(lambda: len(m.estimates) >= 8, 10)
