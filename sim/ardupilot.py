@@ -60,9 +60,13 @@ DATA_STREAMS = {  # REQUEST_DATA_STREAM stream id -> SRx_ parameter
     M.MAV_DATA_STREAM_POSITION: "SR0_POSITION",
     M.MAV_DATA_STREAM_EXTRA1: "SR0_EXTRA1",
 }
+#: messages in no stream group, sent on request, that a GCS may also stream by their interval
+#: (QGroundControl asks HOME_POSITION's on connect): GCS_Common.cpp maps them to MSG_HOME and
+#: MSG_ORIGIN as any other; off until set, with no default rate to reset to
+ON_REQUEST = ("HOME_POSITION", "GPS_GLOBAL_ORIGIN")
 #: messages whose interval a GCS may set or query
 STREAMABLE = ("HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
-              "ATTITUDE", "POSITION_TARGET_GLOBAL_INT")
+              "ATTITUDE", "POSITION_TARGET_GLOBAL_INT") + ON_REQUEST
 #: POSITION_TARGET_GLOBAL_INT type_mask as Rover sends it: position only (velocity,
 #: acceleration, yaw and yaw rate ignored, and the top four bits set)
 TARGET_REPORT_MASK = 8 | 16 | 32 | 64 | 128 | 256 | 1024 | 2048 | 0xF000

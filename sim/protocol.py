@@ -33,8 +33,8 @@ from robustloc.bridges.autopilot import FS_ACTION_MODES
 from robustloc.errors import ConfigError, InputError, TransportError
 from robustloc.graphs.models import BEARING_NOISE_KINDS, BearingNoise, MotionNoise, uniform_std
 from robustloc.sim import telemetry
-from robustloc.sim.ardupilot import (MAX_TARGET_M, SAME_TARGET_M, MODES, POSITION_ONLY_MASK, STREAM_PARAMS, STREAMABLE,
-                                     Mode)
+from robustloc.sim.ardupilot import (MAX_TARGET_M, SAME_TARGET_M, MODES, ON_REQUEST, POSITION_ONLY_MASK, STREAM_PARAMS,
+                                     STREAMABLE, Mode)
 from robustloc.sim.mission import NAV_COMMANDS, ROVER_DO_COMMANDS, ROVER_UNSIMULATED, MissionProtocol
 from robustloc.sim.params import Param, ParamTable, default_params, param_name, param_value_message
 from robustloc.sim.rover import Leg, LegKind, RoverMotion
@@ -65,6 +65,11 @@ BOOT_SECONDS = 2.0
 MIN_SPEED = 0.05
 #: DO_CHANGE_SPEED speed types Rover denies: climb, descent (SPEED_TYPE_CLIMB_SPEED, _DESCENT_SPEED, _ENUM_END)
 _NO_ROVER_SPEED_TYPES = (2, 3, 4)
+#: modes Rover does not arm in (Rover/mode.h: ModeRTL, ModeSmartRTL ``allows_arming`` false)
+_NOT_ARMABLE = (Mode.RTL, Mode.SMART_RTL)
+#: COMPONENT_ARM_DISARM param2 that skips the arming checks (GCS_Common.cpp: the magic force
+#: arm value, 2989, and the force arm/disarm value, 21196)
+_FORCE_ARM, _FORCE_ARM_DISARM = 2989.0, 21196.0
 
 
 @dataclass(frozen=True)
@@ -313,6 +318,8 @@ class Rover(RoverMotion):
         return [self.streams_of(t) for t in self.transports] or [telemetry.Streams(self.params)]
 
     def _build(self, name: str) -> Any:
+        if name in ON_REQUEST:   # streamed at a GCS's interval: the message a request gets
+            return self._reply_for(getattr(M, f"MAVLINK_MSG_ID_{name}"))
         return telemetry.build(self._mav, name, time_ms=self.time_ms, mode=self.mode, armed=self.armed,
                                failsafe=self.failsafe_triggered, belief=self.belief, heading=self.belief_heading,
                                velocity=self.velocity if self.busy else np.zeros(2), unix_us=self.unix_at_zero_us + self.time_us,
@@ -486,12 +493,19 @@ class Rover(RoverMotion):
             self._fly_plan(time.monotonic())
         return True
 
-    def arm(self, armed: bool) -> bool:
+    def arm(self, armed: bool, checks: bool = True) -> bool:
+        """Arm or disarm; False if refused. As Rover's arming checks (Rover/AP_Arming.cpp
+        ``mode_checks``, run by AP_Arming::arm with the "Arm: " prefix): RTL and SMART_RTL
+        do not allow arming (Rover/mode.h ``allows_arming``), "Arm: Mode not armable"
+        (MAV_SEVERITY_CRITICAL); ``checks`` False (a forced arm) skips that check."""
         if armed == self.armed:
             return True
         if armed:
             if self.mode == Mode.INITIALISING:
                 self.text(M.MAV_SEVERITY_CRITICAL, "Arm: Initialising")
+                return False
+            if checks and self.mode in _NOT_ARMABLE:
+                self.text(M.MAV_SEVERITY_CRITICAL, "Arm: Mode not armable")
                 return False
             self.armed = True
             self.text(M.MAV_SEVERITY_INFO, "Throttle armed")
@@ -595,8 +609,9 @@ class Rover(RoverMotion):
     def _command(self, msg: Any, wall: float, command: int, p: list[float]) -> None:
         result = M.MAV_RESULT_UNSUPPORTED
         if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            if p[0] == 1.0:
-                result = M.MAV_RESULT_ACCEPTED if self.arm(True) else M.MAV_RESULT_FAILED
+            if p[0] == 1.0:   # param2 2989 (or 21196) forces it past the arming checks
+                forced = p[1] in (_FORCE_ARM, _FORCE_ARM_DISARM)
+                result = M.MAV_RESULT_ACCEPTED if self.arm(True, checks=not forced) else M.MAV_RESULT_FAILED
             elif p[0] == 0.0:
                 result = M.MAV_RESULT_ACCEPTED if self.arm(False) else M.MAV_RESULT_FAILED
             else:
@@ -631,6 +646,12 @@ class Rover(RoverMotion):
             if reply is not None:
                 self._reply(reply)
             return
+        elif command == M.MAV_CMD_GET_HOME_POSITION:
+            # GCS_Common.cpp handle_command_get_home_position: HOME_POSITION, then
+            # GPS_GLOBAL_ORIGIN, sent as it is handled (before the ack); home is set at boot
+            for msg_id in (M.MAVLINK_MSG_ID_HOME_POSITION, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN):
+                self._reply(self._reply_for(msg_id))
+            result = M.MAV_RESULT_ACCEPTED
         elif command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             # the asking link's interval only (GCS_MAVLINK::set_message_interval of its chan)
             result = M.MAV_RESULT_FAILED

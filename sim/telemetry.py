@@ -6,7 +6,8 @@ LOCAL_NED plane (x north, y east), GLOBAL_POSITION_INT (degE7, mm, cm/s, cdeg) o
 same belief about the EKF origin, SYS_STATUS, SYSTEM_TIME, POSITION_TARGET_GLOBAL_INT
 (the mode's destination, while it has one), and on request
 AUTOPILOT_VERSION, HOME_POSITION and GPS_GLOBAL_ORIGIN (both also once at boot, when
-the EKF origin is set, as ArduPilot broadcasts them); STATUSTEXT and the refusal of
+the EKF origin is set, as ArduPilot broadcasts them, on MAV_CMD_GET_HOME_POSITION, and
+streamed at the interval a GCS sets for them); STATUSTEXT and the refusal of
 MAVLink FTP. ``time_ms`` is ``time_boot_ms``.
 
 :class:`Streams` holds the interval (us) of every streamed message and when it was last
@@ -255,7 +256,8 @@ class Streams:
         """MAV_CMD_SET_MESSAGE_INTERVAL as ArduPilot's GCS_MAVLINK::set_message_interval
         takes it: param2 as an int32 us, -1 off, 0 the default rate, any other below 1 ms
         (another negative too) 1 ms, above 60 s 60 s, else whole ms; FAILED for a message
-        it does not stream; MAV_RESULT."""
+        it does not stream, and for 0 of one in no stream group (HOME_POSITION: no default
+        rate, GCS_MAVLINK::get_default_interval_for_ap_message); MAV_RESULT."""
         name = msg_name(msg_id)
         if name not in STREAMABLE or not math.isfinite(interval_us):
             return M.MAV_RESULT_FAILED
@@ -263,8 +265,10 @@ class Streams:
         if us == -1:
             self.intervals[name] = 0
         elif us == 0:  # default rate
-            self.intervals[name] = _HEARTBEAT_US if name == "HEARTBEAT" else next(
-                self._param_interval(p) for p, names in STREAM_PARAMS.items() if name in names)
+            group = next((p for p, names in STREAM_PARAMS.items() if name in names), None)
+            if name != "HEARTBEAT" and group is None:
+                return M.MAV_RESULT_FAILED
+            self.intervals[name] = _HEARTBEAT_US if group is None else self._param_interval(group)
         else:
             self.intervals[name] = 1000 if us < 1000 else min(us, _MAX_INTERVAL_US) // 1000 * 1000
         return M.MAV_RESULT_ACCEPTED
