@@ -11,7 +11,8 @@ ran one update over the events since the previous one), ``plan``, ``mission``, `
 vehicle paused by its operator, with when it was taken, the arrival at the service's target it
 awaited the step's bearing at, and its telemetry samples of then; or resumed; or a link fact
 of what the service left it in), ``origin`` (the world frame's geodetic origin,
-the first EKF origin a vehicle sent).
+the first EKF origin a vehicle sent), ``target`` (a target the service sent a vehicle that no
+plan holds: the one where it is, before arming it).
 Bursts are group-committed (:meth:`Journal.append_many`: one transaction, one fsync).
 
 The database is written by the journal's own writer *process*
@@ -51,7 +52,7 @@ from robustloc.service.journal_writer import HEADER, INSERT, ONE_STATEMENT, SCHE
 __all__ = ["KINDS", "SCHEMA", "INSERT", "ONE_STATEMENT", "Journal", "JournalError", "JournalEvent", "Durable",
            "check_journal_path", "check_creatable_dir", "check_single_writer", "make_dir", "open_existing"]
 
-KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission", "control", "origin")
+KINDS = ("config", "vehicle", "odometry", "bearing", "update", "plan", "mission", "control", "origin", "target")
 WRITER = Path(__file__).with_name("journal_writer.py")
 OPEN_TIMEOUT = 30.0     # s for the writer process to start and open the database
 CLOSE_TIMEOUT = 30.0    # s for it to checkpoint and exit

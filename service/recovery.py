@@ -314,16 +314,14 @@ class Recovery:
             vs = self.vehicles.get(v) if v is not None else None
             if ev.kind == "plan" and vs is not None:
                 vs.target, vs.heading = tuple(p["target"][:2]), p["heading"]
-                # the vehicle's reported destination after the restart is judged against the
-                # last two (the last may not have been sent: the one before stands then)
-                vs.reports.expect(*vs.target, self.clock())
-                while len(vs.reports.own) > 2:
-                    vs.reports.own.popleft()
-                vs.reports.shown = True
+                self._sent(vs, vs.target)
                 vs.phase, vs.plan_time = Phase.MOVING, float(p["time"])
                 vs.count_plan()
                 last_plans[v] = p   # made a Plan once, after the replay: only the last is kept
                 planned.add(v)
+                continue
+            if ev.kind == "target" and vs is not None:   # the service's own, sent with no plan
+                self._sent(vs, tuple(p["target"][:2]))
                 continue
             try:
                 snap = apply_event(self.est, ev)
@@ -478,6 +476,18 @@ class Recovery:
         want = estimator_config(config)
         if config.estimator != before.estimator or want != self.est.config:
             self.est = make_estimator(config.estimator, want, self.history)
+
+    def _sent(self, vs: VehicleState, target: tuple[float, float]) -> None:
+        """A target the journal says the service sent ``vs`` (a plan's, or one no plan holds:
+        the one where it is before arming it, a ``target`` event): the destination the vehicle
+        reports after the restart is judged against the last two (the last may not have been
+        sent: the one before stands then), as the live service judges it against those it sent,
+        and at once: the vehicle had the time the service was down to take it, no report is
+        awaited as after one just sent."""
+        vs.reports.expect(*target, self.clock())
+        while len(vs.reports.own) > 2:
+            vs.reports.own.popleft()
+        vs.reports.shown = True
 
     def _replan(self, plan_from: dict[str, list[float]], completed: list["VehicleState"]) -> None:
         """The journal ends with an update whose plans were not yet written (they are

@@ -799,6 +799,11 @@ class VehicleControl:
         # the first heartbeat after a restart of ours is judged against what the journal says
         # the service left the vehicle in, as one after a lost link against the last one heard
         restored = vs.mode is None and vs.left_as is not None
+        # ... and one whose journal holds a target of the service's that stands with no fact of
+        # what it left the vehicle in (its target where it is, sent after a hand-back before it
+        # was ready): its reported destination is awaited as then (an operator's "fly to here"
+        # made while the service was down is seen before any target goes over it)
+        sent_before = vs.mode is None and not restored and bool(vs.reports.own)
         before = vs.left_as if restored else None if vs.mode is None else (vs.mode, vs.armed)
         heard_only, vs.left_heard = restored and vs.left_heard, False
         vs.mode = hb.custom_mode
@@ -841,8 +846,8 @@ class VehicleControl:
             # journal, the vehicle may have rebooted meanwhile: see its clock go on first
             vs.clock_checked = not (vs.telemetry or vs.pose_times)
             vs.link = Link.CONFIGURING
-            if back or restored:   # the service's link to it was down: lost, or the service was
-                vs.back_wall, vs.back_after_restart = arrived, restored
+            if back or restored or sent_before:   # the service's link to it was down: lost, or the service was
+                vs.back_wall, vs.back_after_restart = arrived, restored or sent_before
                 if guided and vs.control == Control.SERVICE:
                     # its destination may be an operator's now: seen before any target is sent
                     self.destination_watch.await_report(vs, arrived, now)
@@ -1175,7 +1180,13 @@ class VehicleControl:
         if (vs.target is not None and vs.phase in (Phase.MOVING, Phase.AWAITING_BEARING, Phase.COMPLETING)) \
                 or not vs.telemetry or (vs.steps == 0 and vs.reports.last is None):
             return   # its own target (the move, or at it: a target there would make it take another bearing)
-        _t, x, y = vs.telemetry[-1]
+        t, x, y = vs.telemetry[-1]
+        if not vs.reports.own or vs.reports.own[-1] != (x, y):
+            # journaled before it goes (a ``target`` event), as a plan is: a restart before the
+            # next plan knows it as the service's own (Recovery._sent), and judges the
+            # destination the vehicle reports then against it, not against nothing
+            self.journal.append("target", {"target": [x, y], "time": t, "reason": "where it is, before arming"},
+                                vehicle=vs.vehicle)
         vs.reports.expect(x, y, now)
         self.counters["command.stay"] += 1
         self.out.send(vs.vehicle, autopilot.position_target(vs.vehicle, x, y, int(1000 * vs.telemetry_time),

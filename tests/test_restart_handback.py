@@ -53,3 +53,40 @@ def test_a_vehicle_handed_back_in_guided_with_its_operators_destination_is_drive
         assert abs(((vs.target[0] - THERE[0]) ** 2 + (vs.target[1] - THERE[1]) ** 2) ** 0.5 - step) < 1e-4
     finally:
         rig.journal.close()
+
+
+@pytest.mark.parametrize("reported", ["its own", "an operator's"])
+def test_a_restart_after_the_target_where_it_is_judges_the_reported_destination_against_it(tmp_path, reported):
+    """Its operator disarms it, the resume hands it back, and the service gives it a target
+    where it is (journaled: a ``target`` event) before arming it; the service is restarted
+    before its next plan, the vehicle then GUIDED and armed. Restored, that target is the
+    service's own: reported, the vehicle is driven on at once; an operator's destination
+    reported instead (a "fly to here" made while the service was down) is a takeover, and no
+    target goes over it. Before, the restored service knew no target of its own: it judged no
+    report and its next plan replaced the operator's destination."""
+    rig = _driven(tmp_path)
+    try:
+        rig.report(1)
+        _heard(rig, 1, GUIDED, False, seconds=1.0)   # the operator's disarm
+        assert rig.core.vehicles[1].control == "paused-by-operator"
+        assert rig.core.request("mission", b'{"command": "resume", "vehicle": 1}')["ok"]
+        _heard(rig, 1, GUIDED, False, seconds=1.5)   # the stay, then the arm (not taken yet)
+        stay = [m for v, m in rig.out.sent if v == 1 and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"][-1]
+        here = (float(stay.x), float(stay.y))
+        assert [tuple(e.payload["target"]) for e in rig.journal.events(("target",))][-1] == here
+        rig = _restart(rig, tmp_path)
+        vs = rig.core.vehicles[1]
+        assert list(vs.reports.own) == [here]
+        rig.heartbeat(1)   # GUIDED and armed now
+        assert vs.reports.gate is not None and _targets(rig) == 0   # its destination first
+        _report(rig, 1, *(here if reported == "its own" else THERE))
+        _heard(rig, 1, GUIDED, True, seconds=1.0)
+        if reported == "its own":
+            assert vs.control == "service" and vs.link == "ready" and _targets(rig) == 1, vs.control_reason
+            assert rig.core.counters["vehicle.no_target_report"] == 0   # on at once, not at the wait's end
+        else:
+            assert vs.control == "paused-by-operator" and "the service did not send" in vs.control_reason
+            _heard(rig, 1, GUIDED, True, seconds=5.0)
+            assert _targets(rig) == 0
+    finally:
+        rig.journal.close()
