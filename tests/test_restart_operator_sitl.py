@@ -35,11 +35,11 @@ MISSION = keys.service_queryable("robustloc", "mission")
 HEALTH = keys.service_queryable("robustloc", "health")
 
 
-def _control_events(journal) -> list[dict]:
-    """The journal's control events, read-only beside the service writing it."""
+def _control_events(journal, kind: str = "control") -> list[dict]:
+    """The journal's control events (or those of ``kind``), read-only beside the service writing it."""
     try:
         with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
-            rows = db.execute("SELECT payload FROM events WHERE kind='control' ORDER BY seq").fetchall()
+            rows = db.execute("SELECT payload FROM events WHERE kind=? ORDER BY seq", (kind,)).fetchall()
     except sqlite3.Error:
         return []
     return [json.loads(r[0]) for r in rows]

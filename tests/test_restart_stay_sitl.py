@@ -7,10 +7,8 @@ link through pymavlink (tests/test_restart_operator_sitl.py's rig)."""
 
 from __future__ import annotations
 
-import json
 import math
 import signal
-import sqlite3
 import threading
 import time
 
@@ -20,16 +18,6 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from conftest import pipe_so_far, query_json, station_command, wait_until
 from robustloc.bridges.autopilot import GUIDED
 from test_restart_operator_sitl import MISSION, _control_events, _driven, _rig
-
-
-def _targets(journal) -> list[dict]:
-    """The journal's ``target`` events, read-only beside the service writing it."""
-    try:
-        with sqlite3.connect(f"file:{journal}?mode=ro", uri=True, timeout=1.0) as db:
-            rows = db.execute("SELECT payload FROM events WHERE kind='target' ORDER BY seq").fetchall()
-    except sqlite3.Error:
-        return []
-    return [json.loads(r[0]) for r in rows]
 
 
 @pytest.mark.slow
@@ -75,7 +63,7 @@ def test_a_restart_right_after_the_target_where_it_is_knows_that_target_as_the_s
         with sitl._lock:
             held = sitl.rover.guided_target
         assert held is not None and math.dist(held, where) < 1e-3, (held, where)   # the stay, taken
-        stays = _targets(serve.journal)
+        stays = _control_events(serve.journal, "target")
         assert stays and math.dist(stays[-1]["target"], where) < 1e-3, stays   # journaled as the service's
         assert sitl.state().armed == armed and sitl.state().mode == GUIDED
         takeovers, legs = len(paused()), sitl.state().legs_completed
