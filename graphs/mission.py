@@ -14,7 +14,7 @@ simulator read the same files the same way. Pure: no file I/O here.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import InitVar, dataclass, fields, replace
 from typing import Any
 
 from robustloc.errors import ConfigError, InputError, kind_text, refused_text
@@ -56,35 +56,45 @@ class MissionModel:
     outlier_rate: float = 0.0
     model_sigma: float = 0.0
     sensor_frame: str = "world"
+    #: what every error of its checks starts with (not a field: never stored, compared or
+    #: written): the file its keys came from (:meth:`from_mapping`), else "mission '<name>'"
+    where: InitVar[str] = ""
 
-    def __post_init__(self) -> None:
+    def where_text(self, where: str) -> str:
+        """The context an error of the checks starts with: ``where`` when given (a scenario
+        file's), else the model's name (a preset, a model built in code)."""
+        return where or f"mission {self.name!r}"
+
+    def __post_init__(self, where: str = "") -> None:
+        where = self.where_text(where)
+
         def finite(name: str, positive: bool = False) -> None:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool):
-                raise ConfigError(f"mission {self.name!r}: {name} must be a number, got {kind_text(v)}")
+                raise ConfigError(f"{where}: {name} must be a number, got {kind_text(v)}")
             if not math.isfinite(v) or v < 0 or (positive and v == 0):
                 kind = "positive" if positive else "non-negative"
-                raise ConfigError(f"mission {self.name!r}: {name} must be a finite {kind} number, got {v!r}")
+                raise ConfigError(f"{where}: {name} must be a finite {kind} number, got {v!r}")
 
         finite("step", positive=True)
         for name in ("step_rel_bound", "heading_bound_deg", "bearing_bound_deg", "model_sigma"):
             finite(name)
         if self.bearing_bound_deg > MAX_BEARING_BOUND_DEG:
-            raise ConfigError(f"mission {self.name!r}: bearing_bound_deg must be in (0, {MAX_BEARING_BOUND_DEG:.1f}] "
+            raise ConfigError(f"{where}: bearing_bound_deg must be in (0, {MAX_BEARING_BOUND_DEG:.1f}] "
                               f"deg (a bearing std of at most 45 deg), got {self.bearing_bound_deg!r}")
         if self.heading_bound_deg > MAX_HEADING_BOUND_DEG:
-            raise ConfigError(f"mission {self.name!r}: heading_bound_deg must be in [0, {MAX_HEADING_BOUND_DEG:g}] deg "
+            raise ConfigError(f"{where}: heading_bound_deg must be in [0, {MAX_HEADING_BOUND_DEG:g}] deg "
                               "(the odometry model's first-order heading error is consistent up to there), "
                               f"got {self.heading_bound_deg!r}")
         for name, allowed in (("sensor_frame", FRAMES), ("bearing_noise", BEARING_NOISE_KINDS)):
             v = getattr(self, name)
             if not isinstance(v, str) or v not in allowed:
-                raise ConfigError(f"mission {self.name!r}: {name} must be one of {', '.join(allowed)}, "
+                raise ConfigError(f"{where}: {name} must be one of {', '.join(allowed)}, "
                                   f"got {refused_text(v, str)}")
         try:
             self.bearing_noise_model
         except InputError as exc:
-            raise ConfigError(f"mission {self.name!r}: {exc}") from exc
+            raise ConfigError(f"{where}: {exc}") from exc
 
     @property
     def motion_noise(self) -> MotionNoise:
@@ -142,7 +152,7 @@ class MissionModel:
         if keep_wide:
             values["heading_bound_deg"] = MAX_HEADING_BOUND_DEG   # the rest checked as for any mission
         try:
-            model = MissionModel(**values)
+            model = MissionModel(**values, where=where)
         except TypeError as exc:
             raise ConfigError(f"{where}: {exc}") from exc
         if keep_wide:

@@ -170,34 +170,39 @@ class Scenario(MissionModel):
     heading_drift_deg: float = 0.0
     bearing_lag_steps: float = 0.0
 
-    def __post_init__(self) -> None:
-        check_numeric_keys({k: getattr(self, k) for k in NUMERIC_KEYS}, f"scenario {self.name!r}")
-        super().__post_init__()
+    def where_text(self, where: str) -> str:
+        return where or f"scenario {self.name!r}"
+
+    def __post_init__(self, where: str = "") -> None:
+        where = self.where_text(where)
+        check_numeric_keys({k: getattr(self, k) for k in NUMERIC_KEYS}, where)
+        super().__post_init__(where)
         for name in ("source", "start"):
             v = getattr(self, name)
             if not _finite_pair(v):
-                raise ConfigError(f"scenario {self.name!r}: {name} must be {_PAIR_TEXT}, got {_pair_shown(v)}")
+                raise ConfigError(f"{where}: {name} must be {_PAIR_TEXT}, got {_pair_shown(v)}")
             object.__setattr__(self, name, (float(v[0]), float(v[1])))
         if not _finite_number(self.start_heading_deg):
-            raise ConfigError(f"scenario {self.name!r}: start_heading_deg must be a finite number")
+            raise ConfigError(f"{where}: start_heading_deg must be a finite number")
         if not isinstance(self.steps, (int, float)) or isinstance(self.steps, bool):
-            raise ConfigError(f"scenario {self.name!r}: steps must be an integer, got {kind_text(self.steps)}")
+            raise ConfigError(f"{where}: steps must be an integer, got {kind_text(self.steps)}")
         if not isinstance(self.steps, int) or not 1 <= self.steps <= MAX_STEPS:
-            raise ConfigError(f"scenario {self.name!r}: steps must be an integer in 1..{MAX_STEPS}, got {self.steps!r}")
-        _check_start_range(self.source, self.start, f"scenario {self.name!r}: start")
+            raise ConfigError(f"{where}: steps must be an integer in 1..{MAX_STEPS}, got {self.steps!r}")
+        _check_start_range(self.source, self.start, f"{where}: start")
         if not float(self.outlier_burst).is_integer():      # in range already (NUMERIC_KEYS); 8.0 is 8
-            raise ConfigError(f"scenario {self.name!r}: outlier_burst must be an integer in [1, 1000] bearings, "
+            raise ConfigError(f"{where}: outlier_burst must be an integer in [1, 1000] bearings, "
                               f"got {self.outlier_burst!r}")
         object.__setattr__(self, "outlier_burst", int(self.outlier_burst))
         if self.bearing_std * self.bearing_noise_scale > BEARING_STD_MAX:
-            raise ConfigError(f"scenario {self.name!r}: bearing_noise_scale {self.bearing_noise_scale:g} makes the true "
+            raise ConfigError(f"{where}: bearing_noise_scale {self.bearing_noise_scale:g} makes the true "
                               f"bearing std {math.degrees(self.bearing_std * self.bearing_noise_scale):.3g} deg, "
                               f"above {math.degrees(BEARING_STD_MAX):g} deg")
-        object.__setattr__(self, "vehicles", self._checked_vehicles())
+        object.__setattr__(self, "vehicles", self._checked_vehicles(where))
 
-    def _checked_vehicles(self) -> tuple[VehicleStart, ...]:
-        """``vehicles`` as VehicleStart s (TOML tables or VehicleStart s), ConfigError otherwise."""
-        where = f"scenario {self.name!r}: vehicles"
+    def _checked_vehicles(self, where: str) -> tuple[VehicleStart, ...]:
+        """``vehicles`` as VehicleStart s (TOML tables or VehicleStart s), ConfigError otherwise
+        (starting with ``where``)."""
+        where = f"{where}: vehicles"
         if not isinstance(self.vehicles, (tuple, list)):
             raise ConfigError(f"{where} must be a list of tables {_VEHICLE_TABLE}, got {kind_text(self.vehicles)}")
         if len(self.vehicles) > MAX_VEHICLES - 1:
@@ -355,8 +360,9 @@ def scenario_toml(keys: dict) -> str:
     return "".join(f"{k} = {_toml_value(v)}\n" for k, v in keys.items())
 
 
-def _with_truth(mission: MissionModel, **truth) -> Scenario:
-    return Scenario(**{f.name: getattr(mission, f.name) for f in fields(MissionModel)}, **truth)
+def _with_truth(mission: MissionModel, where: str = "", **truth) -> Scenario:
+    """``mission`` with the ``truth`` keys; ``where`` starts every error (a file's name)."""
+    return Scenario(**{f.name: getattr(mission, f.name) for f in fields(MissionModel)}, where=where, **truth)
 
 
 PRESETS: dict[str, Scenario] = {
@@ -479,6 +485,6 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     mission = MissionModel.from_mapping(data, path.stem, where=f"scenario file {path}", ignore=TRUTH_KEYS)
     truth = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items() if k in TRUTH_KEYS}
     try:
-        return _with_truth(mission, **truth)
+        return _with_truth(mission, f"scenario file {path}", **truth)
     except TypeError as exc:
         raise ConfigError(f"scenario file {path}: {exc}") from exc

@@ -62,31 +62,64 @@ def test_a_numeric_scenario_key_of_the_wrong_type_is_named_as_such(tmp_path, key
 
 
 @pytest.mark.parametrize("text, says", [
-    ('steps = "120"', "scenario 's': steps must be an integer, got the string '120'"),
-    ("steps = true", "scenario 's': steps must be an integer, got the boolean true"),
-    ("steps = 12.5", "scenario 's': steps must be an integer in 1..2147483647, got 12.5"),
-    ('source = ["0", 1]', "scenario 's': source must be two finite numbers within ±1e7 m, got the list ['0', 1]"),
-    ('source = "0, 1"', "scenario 's': source must be two finite numbers within ±1e7 m, got the string '0, 1'"),
-    ("start = [1e8, 0]", "scenario 's': start must be two finite numbers within ±1e7 m, got [100000000.0, 0]"),
-    ('vehicles = "two"', "scenario 's': vehicles must be a list of tables {start = [x, y], start_heading_deg = h, "
+    ('steps = "120"', "steps must be an integer, got the string '120'"),
+    ("steps = true", "steps must be an integer, got the boolean true"),
+    ("steps = 12.5", "steps must be an integer in 1..2147483647, got 12.5"),
+    ('source = ["0", 1]', "source must be two finite numbers within ±1e7 m, got the list ['0', 1]"),
+    ('source = "0, 1"', "source must be two finite numbers within ±1e7 m, got the string '0, 1'"),
+    ("start = [1e8, 0]", "start must be two finite numbers within ±1e7 m, got [100000000.0, 0]"),
+    ('vehicles = "two"', "vehicles must be a list of tables {start = [x, y], start_heading_deg = h, "
                          "compass_bias_deg = b}, got the string 'two'"),
-    ("vehicles = [3]", "scenario 's': vehicles: vehicle 2 must be a table {start = [x, y], start_heading_deg = h, "
+    ("vehicles = [3]", "vehicles: vehicle 2 must be a table {start = [x, y], start_heading_deg = h, "
                        "compass_bias_deg = b}, got the number 3"),
-    ('vehicles = [{start = [true, 1]}]', "scenario 's': vehicles: vehicle 2: start must be two finite numbers within "
+    ('vehicles = [{start = [true, 1]}]', "vehicles: vehicle 2: start must be two finite numbers within "
                                          "±1e7 m, got the list [True, 1]"),
     ('vehicles = [{start = [1, 1], compass_bias_deg = "2"}]',
-     "scenario 's': vehicles: vehicle 2: compass_bias_deg must be a number, got the string '2'"),
+     "vehicles: vehicle 2: compass_bias_deg must be a number, got the string '2'"),
     ("name = 3", "name must be a string, got the number 3"),
-    ("sensor_frame = 2", "mission 's': sensor_frame must be one of world, body, got the number 2"),
-    ('sensor_frame = "north-up"', "mission 's': sensor_frame must be one of world, body, got 'north-up'"),
-    ("bearing_noise = 1", "mission 's': bearing_noise must be one of uniform, gaussian, student-t, got the number 1"),
+    ("sensor_frame = 2", "sensor_frame must be one of world, body, got the number 2"),
+    ('sensor_frame = "north-up"', "sensor_frame must be one of world, body, got 'north-up'"),
+    ("bearing_noise = 1", "bearing_noise must be one of uniform, gaussian, student-t, got the number 1"),
+    ('bearing_noise = "cauchy"', "bearing_noise must be one of uniform, gaussian, student-t, got 'cauchy'"),
+    ("outlier_burst = 2.5", "outlier_burst must be an integer in [1, 1000] bearings, got 2.5"),
+    ("bearing_bound_deg = 70.0\nbearing_noise_scale = 2.0", "bearing_noise_scale 2 makes the true bearing std "
+                                                           "80.8 deg, above 45 deg"),
+    ("vehicles = [{start = [0, 1]}]", "vehicles: vehicle 2: start must differ from source by at least 1e-9 m, got 0 m"),
 ])
 def test_the_scenarios_other_keys_of_the_wrong_type_are_named_as_such(tmp_path, text, says):
+    """Each error names the file first, then the key (not "scenario 's'" or "mission 's'",
+    the names of a scenario or a mission built in code); the service's reader of the
+    mission keys says the same."""
     path = tmp_path / "s.toml"
     path.write_text(text + "\n")
     with pytest.raises(ConfigError) as refused:
         load_scenario(path)
-    assert str(refused.value).endswith(says) and "\n" not in str(refused.value), str(refused.value)
+    assert str(refused.value) == f"scenario file {path}: {says}"
+    if not {line.split(" = ")[0] for line in text.splitlines()} & set(TRUTH_KEYS):
+        with pytest.raises(ConfigError) as refused:
+            load_mission(path)
+        assert str(refused.value) == f"scenario file {path}: {says}"
+
+
+def test_a_scenario_or_mission_built_in_code_is_named_by_its_name_and_a_files_context_is_not_kept():
+    """Outside a file the errors name the scenario or the mission; the file's context is no
+    field of either: a scenario read from a file equals the one built with its keys."""
+    from robustloc.graphs.mission import MissionModel
+    from robustloc.sim.scenarios import Scenario
+
+    with pytest.raises(ConfigError, match=r"^scenario 's': bearing_noise must be one of .*, got 'cauchy'$"):
+        Scenario(name="s", bearing_noise="cauchy")
+    with pytest.raises(ConfigError, match=r"^mission 'm': bearing_noise must be one of .*, got 'cauchy'$"):
+        MissionModel(name="m", bearing_noise="cauchy")
+    assert "where" not in {f.name for f in fields(Scenario)}
+
+
+def test_a_scenario_read_from_a_file_equals_the_one_built_in_code(tmp_path):
+    from robustloc.sim.scenarios import Scenario
+
+    path = tmp_path / "s.toml"
+    path.write_text('name = "s"\noutlier_rate = 0.3\nsteps = 7\n')
+    assert load_scenario(path) == Scenario(name="s", outlier_rate=0.3, steps=7)
 
 
 def test_a_comparison_and_a_service_refuse_a_string_step_in_one_line_writing_nothing(tmp_path, capsys):
