@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from robustloc.errors import WireError, shown
+from robustloc.errors import WireError, kind_text, refused_text, shown
 
 SCHEMA_VERSION = 1
 
@@ -51,6 +51,17 @@ def _fail(kind: str, name: str, why: str) -> MessageError:
     return MessageError(f"{kind}: field {name!r} {why}")
 
 
+def _kind(value: Any) -> str:
+    """A field of the wrong type in JSON's words (:func:`robustloc.errors.kind_text`): "the
+    string '1'", "the boolean true", "null", "the list [1]", "the object {'a': 1}"."""
+    return kind_text(value, json=True)
+
+
+def _refused(value: Any, expected: type) -> str:
+    """A refused field: the value when of the ``expected`` type, else :func:`_kind`."""
+    return refused_text(value, expected, json=True)
+
+
 def _require(obj: Mapping[str, Any], kind: str, name: str) -> Any:
     if name not in obj or obj[name] is None:
         raise _fail(kind, name, "is missing")
@@ -59,7 +70,7 @@ def _require(obj: Mapping[str, Any], kind: str, name: str) -> Any:
 
 def _float(value: Any, kind: str, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _fail(kind, name, f"must be a number, got {type(value).__name__}")
+        raise _fail(kind, name, f"must be a number, got {_kind(value)}")
     out = float(value)
     if not math.isfinite(out):
         raise _fail(kind, name, f"must be finite, got {shown(value)}")
@@ -70,31 +81,31 @@ def _int(value: Any, kind: str, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         if isinstance(value, float) and value.is_integer():
             return int(value)
-        raise _fail(kind, name, f"must be an integer, got {shown(value)}")
+        raise _fail(kind, name, f"must be an integer, got {_kind(value)}")
     return int(value)
 
 
 def _str(value: Any, kind: str, name: str) -> str:
     if not isinstance(value, str):
-        raise _fail(kind, name, f"must be a string, got {type(value).__name__}")
+        raise _fail(kind, name, f"must be a string, got {_kind(value)}")
     return value
 
 
 def _bool(value: Any, kind: str, name: str) -> bool:
     if not isinstance(value, bool):
-        raise _fail(kind, name, f"must be true or false, got {shown(value)}")
+        raise _fail(kind, name, f"must be true or false, got {_kind(value)}")
     return value
 
 
 def _vector(value: Any, n: int, kind: str, name: str) -> tuple[float, ...]:
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != n:
-        raise _fail(kind, name, f"must be a list of {n} numbers, got {shown(value)}")
+        raise _fail(kind, name, f"must be a list of {n} numbers, got {_kind(value)}")
     return tuple(_float(v, kind, f"{name}[{i}]") for i, v in enumerate(value))
 
 
 def _matrix2(value: Any, kind: str, name: str) -> tuple[tuple[float, float], tuple[float, float]]:
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
-        raise _fail(kind, name, f"must be a 2x2 list of numbers, got {shown(value)}")
+        raise _fail(kind, name, f"must be a 2x2 list of numbers, got {_kind(value)}")
     rows = tuple(_vector(row, 2, kind, f"{name}[{i}]") for i, row in enumerate(value))
     return rows  # type: ignore[return-value]
 
@@ -125,13 +136,13 @@ def _loads(data: bytes | bytearray | memoryview | str, kind: str) -> dict[str, A
     except RecursionError as exc:   # nesting deeper than the interpreter's stack: a few KiB of "["
         raise MessageError(f"{kind}: payload is nested too deeply to decode") from exc
     if not isinstance(obj, dict):
-        raise MessageError(f"{kind}: payload must be a JSON object, got {type(obj).__name__}")
+        raise MessageError(f"{kind}: payload must be a JSON object, got {_kind(obj)}")
     got_type = obj.get("type")
     if got_type != kind:
         raise MessageError(f"{kind}: payload has type {shown(got_type)}, expected {kind!r}")
     schema = obj.get("schema")
     if isinstance(schema, bool) or not isinstance(schema, int):
-        raise MessageError(f"{kind}: field 'schema' must be an integer version, got {shown(schema)}")
+        raise MessageError(f"{kind}: field 'schema' must be an integer version, got {_kind(schema)}")
     if schema > SCHEMA_VERSION or schema < 1:
         raise MessageError(f"{kind}: schema version {schema} not supported (this build reads 1..{SCHEMA_VERSION})")
     return obj
@@ -193,7 +204,7 @@ class Bearing(_Message):
         # goes through the checks that convert or refuse it
         kind, setattr_ = self.TYPE, object.__setattr__
         if self.clock not in BEARING_CLOCKS:
-            raise _fail(kind, "clock", f"must be one of {BEARING_CLOCKS}, got {shown(self.clock)}")
+            raise _fail(kind, "clock", f"must be one of {BEARING_CLOCKS}, got {_refused(self.clock, str)}")
         vehicle = self.vehicle
         if type(vehicle) is not int:
             setattr_(self, "vehicle", vehicle := _int(vehicle, kind, "vehicle"))
@@ -209,7 +220,7 @@ class Bearing(_Message):
             raise _fail(kind, "azimuth", f"must be within +-{MAX_AZIMUTH:g} rad, got {azimuth:g}")
         setattr_(self, "azimuth", wrap_angle(azimuth))
         if self.frame not in BEARING_FRAMES:
-            raise _fail(kind, "frame", f"must be one of {BEARING_FRAMES}, got {shown(self.frame)}")
+            raise _fail(kind, "frame", f"must be one of {BEARING_FRAMES}, got {_refused(self.frame, str)}")
         sigma = self.sigma
         if type(sigma) is not float or sigma - sigma != 0.0:
             setattr_(self, "sigma", sigma := _float(sigma, kind, "sigma"))
@@ -380,7 +391,7 @@ class Plan(_Message):
         for name in ("candidates", "candidate_scores"):
             v = getattr(self, name)
             if isinstance(v, (str, bytes, Mapping)) or not hasattr(v, "__len__"):
-                raise _fail(k, name, f"must be a list of numbers, got {shown(v)}")
+                raise _fail(k, name, f"must be a list of numbers, got {_kind(v)}")
         if len(self.candidates) != len(self.candidate_scores):
             raise _fail(k, "candidate_scores", f"has {len(self.candidate_scores)} values for "
                                                f"{len(self.candidates)} candidates")

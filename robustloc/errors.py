@@ -86,12 +86,13 @@ def one_line(text: str, limit: int = REASON_CHARS) -> str:
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
-def kind_text(value: object) -> str:
+def kind_text(value: object, json: bool = False) -> str:
     """A value of the wrong type as a type error names it: its kind in the words of the TOML
     and JSON files it comes from, then the value (:func:`shown`): "the string '1'", "the
-    boolean true", "the number 2.5", "the list [1, 2]", "the table {'a': 1}", "null", "the
-    date-time 1979-05-27" (TOML's dates and times), so that ``step = "1"`` is refused as
-    "step must be a number, got the string '1'", not as a number out of range."""
+    boolean true", "the number 2.5", "the list [1, 2]", "the table {'a': 1}" (``json``: "the
+    object {'a': 1}", as a wire message's JSON names it), "null", "the date-time 1979-05-27"
+    (TOML's dates and times), so that ``step = "1"`` is refused as "step must be a number,
+    got the string '1'", not as a number out of range."""
     if value is None:
         return "null"
     if isinstance(value, bool):
@@ -103,15 +104,15 @@ def kind_text(value: object) -> str:
     if isinstance(value, (list, tuple)):
         return f"the list {shown(list(value))}"
     if isinstance(value, dict):
-        return f"the table {shown(value)}"
+        return f"the {'object' if json else 'table'} {shown(value)}"
     if isinstance(value, (datetime.date, datetime.time)):
         return f"the date-time {value.isoformat()}"
     return f"{shown(value)}, of type {type(value).__name__}"
 
 
-def refused_text(value: object, expected: type | tuple[type, ...]) -> str:
+def refused_text(value: object, expected: type | tuple[type, ...], json: bool = False) -> str:
     """A refused value as its error names it: :func:`shown` when it is of the ``expected``
-    type (a wrong value: "got 'normal'", "got -3"), :func:`kind_text` when not (a wrong type:
-    "got the number 1"); a boolean is never of a numeric type here."""
+    type (a wrong value: "got 'normal'", "got -3"), :func:`kind_text` (``json`` as there) when
+    not (a wrong type: "got the number 1"); a boolean is never of a numeric type here."""
     numeric = isinstance(value, bool) and not (isinstance(expected, type) and issubclass(expected, bool))
-    return shown(value) if isinstance(value, expected) and not numeric else kind_text(value)
+    return shown(value) if isinstance(value, expected) and not numeric else kind_text(value, json)

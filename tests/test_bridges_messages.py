@@ -81,6 +81,50 @@ def test_bad_values_rejected(raw, field):
         Bearing.from_bytes(raw)
 
 
+@pytest.mark.parametrize("changes, says", [
+    ({"time": "1.5"}, "field 'time' must be a number, got the string '1.5'"),
+    ({"azimuth": True}, "field 'azimuth' must be a number, got the boolean true"),
+    ({"sigma": [0.1]}, "field 'sigma' must be a number, got the list [0.1]"),
+    ({"sigma": {"deg": 5}}, "field 'sigma' must be a number, got the object {'deg': 5}"),
+    ({"vehicle": "1"}, "field 'vehicle' must be an integer, got the string '1'"),
+    ({"vehicle": 1.5}, "field 'vehicle' must be an integer, got the number 1.5"),
+    ({"seq": [1]}, "field 'seq' must be an integer, got the list [1]"),
+    ({"sensor": 3}, "field 'sensor' must be a string, got the number 3"),
+    ({"sensor": None}, "field 'sensor' must be a string, got null"),
+    ({"frame": 1}, "field 'frame' must be one of ('world', 'body'), got the number 1"),
+    ({"frame": "ned"}, "field 'frame' must be one of ('world', 'body'), got 'ned'"),
+    ({"clock": False}, "field 'clock' must be one of ('boot', 'unix'), got the boolean false"),
+    ({"schema": "1"}, "field 'schema' must be an integer version, got the string '1'"),
+])
+def test_a_field_of_the_wrong_type_is_named_in_jsons_words_as_the_loaders_name_theirs(changes, says):
+    """The words of robustloc.errors.kind_text (a JSON object is "the object", not TOML's
+    "the table"), still a MessageError naming the field."""
+    with pytest.raises(MessageError) as refused:
+        Bearing.from_bytes(json.dumps(_bearing_dict(**changes)).encode())
+    assert str(refused.value) == f"bearing: {says}"
+
+
+@pytest.mark.parametrize("raw, says", [
+    (b"[1, 2]", "bearing: payload must be a JSON object, got the list [1, 2]"),
+    (b'"x"', "bearing: payload must be a JSON object, got the string 'x'"),
+    (b"null", "bearing: payload must be a JSON object, got null"),
+])
+def test_a_payload_of_the_wrong_type_is_named_in_jsons_words(raw, says):
+    with pytest.raises(MessageError) as refused:
+        Bearing.from_bytes(raw)
+    assert str(refused.value) == says
+
+
+def test_the_other_messages_vectors_and_matrices_say_the_same():
+    obj = json.loads(SAMPLES[2].to_bytes())
+    for name, value, says in (("source", "0, 1", "field 'source' must be a list of 2 numbers, got the string '0, 1'"),
+                              ("source", [0.1, "1"], "field 'source[1]' must be a number, got the string '1'"),
+                              ("source_cov", 7, "field 'source_cov' must be a 2x2 list of numbers, got the number 7")):
+        with pytest.raises(MessageError) as refused:
+            Estimate.from_bytes(json.dumps(obj | {name: value}).encode())
+        assert str(refused.value) == f"estimate: {says}"
+
+
 @pytest.mark.parametrize("raw, why", [
     (b"\xff\xfe", "UTF-8"),
     (b"{not json", "JSON"),

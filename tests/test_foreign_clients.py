@@ -575,3 +575,27 @@ def test_stick_and_rc_release_traffic_is_not_a_takeover_but_an_rc_override_is():
     drive = mav.rc_channels_override_encode(1, 1, 1500, *([65535] * 7))
     assert autopilot.takeover_by(drive, 1) == "RC_CHANNELS_OVERRIDE"
     assert autopilot.takeover_by(drive, 2) is None   # addressed to another vehicle
+
+
+def test_a_bearing_with_a_field_of_the_wrong_type_is_refused_naming_it_as_the_loaders_do(tmp_path):
+    """A foreign sensor's bearing over real Zenoh with ``"time": "1.5"`` (a string): refused,
+    counted under rejected.bearing, its reason naming the field and the value in JSON's words
+    (robustloc.errors.kind_text), nothing journaled; the same bearing with a number is used."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0)
+    try:
+        with Service(config, session=pair.a) as svc:
+            link = registered_vehicle(pair.b, svc)
+            good = json.loads(Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world", sigma=0.1, seq=1).to_bytes())
+            pair.b.put(keys.bearing("robustloc", 1), json.dumps(good | {"time": "1.5", "seq": 0}).encode())
+            pair.b.put(keys.bearing("robustloc", 1), json.dumps(good).encode())
+            state_key = keys.service_queryable("robustloc", "state")
+            assert wait_until(lambda: query_json(pair.b, state_key)["counters"].get("rejected.bearing") == 1 and
+                              query_json(pair.b, state_key)["counters"].get("bearing.accepted") == 1, 20)
+            reasons = [r.reason for r in list(svc.core.rejections)]
+            assert "undecodable: bearing: field 'time' must be a number, got the string '1.5'" in reasons, reasons
+            assert [e.payload["seq"] for e in svc.journal.events(("bearing",))] == [1]
+            link.close()
+    finally:
+        pair.b.close()
+        pair.a.close()
