@@ -50,7 +50,7 @@ from robustloc.graphs.records import COVARIANCE_SCALES
 from robustloc.sim.compare_run import COLUMNS, PATH_COLUMNS, RunResult, RunSpec, simulate_run
 from robustloc.sim.oracle import ORACLES
 from robustloc.sim.plots import FIGURE_NAMES, write_figures
-from robustloc.sim.report import REFERENCE, arrays, markdown, seeds_markdown, summarise
+from robustloc.sim.report import REFERENCE, arrays, gate_restart_text, markdown, seeds_markdown, summarise
 from robustloc.sim.scenarios import PRESETS, RUNNABLE_CASES, Scenario, load_scenario
 from robustloc.sim.stats import MIN_CI_RUNS
 from robustloc.sim.strategies import STRATEGIES, parse_strategies
@@ -206,16 +206,20 @@ def exception_lines(results: list[RunResult]) -> list[str]:
 
 
 def gate_restart_lines(results: list[RunResult]) -> list[str]:
-    """One line per (scenario, strategy) whose runs' estimator restarted from its records
-    because the gate refused most new bearings (:attr:`RunResult.gate_restarts`): the count,
-    and in how many of its runs. What the estimator warns at each restart (a service's
-    operator needs each) a comparison says once, in merge order."""
-    runs: dict[tuple[str, str], list[int]] = {}
+    """One line per scenario some of whose runs' estimator restarted from its records because
+    the gate refused most new bearings (:attr:`RunResult.gate_restarts`), naming its strategies
+    with their counts (:func:`robustloc.sim.report.gate_restart_text`). What the estimator
+    warns at each restart (a service's operator needs each) a comparison says once, in merge
+    order; summary.json keeps each strategy's count."""
+    runs: dict[str, dict[str, list[int]]] = {}
     for res in results:
-        runs.setdefault((res.spec.scenario.name, res.spec.strategy), []).append(res.gate_restarts)
-    return [f"{scenario}, {strategy}: the gate refused most new bearings and the estimate restarted from its "
-            f"records {sum(n)} time{'s' if sum(n) > 1 else ''}, in {sum(1 for k in n if k)} of {len(n)} runs"
-            for (scenario, strategy), n in runs.items() if any(n)]
+        runs.setdefault(res.spec.scenario.name, {}).setdefault(res.spec.strategy, []).append(res.gate_restarts)
+    lines = []
+    for scenario, by_strategy in runs.items():
+        text = gate_restart_text({s: (sum(n), sum(1 for k in n if k), len(n)) for s, n in by_strategy.items()})
+        if text:
+            lines.append(f"{scenario}: {text}")
+    return lines
 
 
 def _progress(total: int, enabled: bool):

@@ -119,6 +119,25 @@ def rerun_command(summary: dict, scenario_file: str = "FILE.toml") -> str:
     return shlex.join(words)
 
 
+def gate_restart_text(counts: dict[str, tuple[int, int, int]]) -> str | None:
+    """The restarts of the estimator because its gate refused most new bearings
+    (:attr:`RunResult.gate_restarts`) of one scenario's strategies, said once: ``counts`` maps
+    each strategy (in merge order) to (restarts, runs with one, runs); strategies with the
+    same counts are named together, the counts of each kept. None when no run restarted.
+    "the gate refused most new bearings and the estimate restarted from its records, in 2 of
+    3 strategies: straight, circle 6 times in 4 of 4 runs; adaptive-d 7 times in 4 of 4 runs"."""
+    groups: dict[tuple[int, int, int], list[str]] = {}
+    for strategy, n in counts.items():
+        if n[0]:
+            groups.setdefault(n, []).append(strategy)
+    if not groups:
+        return None
+    said = "; ".join(f"{', '.join(names)} {n} time{'s' if n > 1 else ''} in {k} of {runs} runs"
+                     for (n, k, runs), names in groups.items())
+    return (f"the gate refused most new bearings and the estimate restarted from its records, in "
+            f"{sum(map(len, groups.values()))} of {len(counts)} strategies: {said}")
+
+
 def checkpoints(steps: int) -> tuple[int, int, int]:
     """Report steps: (steps/3, 2 steps/3, steps) rounded; (40, 80, 120) for 120 steps."""
     return (max(1, round(steps / 3)), max(1, round(2 * steps / 3)), steps)
@@ -181,6 +200,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     cpu = {s: [] for s in config.strategies}
     failures = {s: 0 for s in config.strategies}
     crashes = {s: [] for s in config.strategies}
+    gate_restarts = {s: [] for s in config.strategies}
     planner_errors = {s: 0 for s in config.strategies}
     graph_bounds = {s: np.full(config.runs, np.nan) for s in config.strategies}
     model_bounds = {s: np.full(config.runs, np.nan) for s in config.strategies}
@@ -194,6 +214,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         cpu[res.spec.strategy].append(res.cpu_seconds)
         failures[res.spec.strategy] += res.failures
         planner_errors[res.spec.strategy] += res.planner_errors
+        gate_restarts[res.spec.strategy].append(res.gate_restarts)
         if res.crash:
             crashes[res.spec.strategy].append(f"run {res.spec.run}, {res.crash}")
     rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0xB007]))
@@ -255,6 +276,8 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         entry["estimator_exceptions"] = len(crashes[s])
         entry["estimator_exception_examples"] = crashes[s][:3]
         entry["planner_errors"] = planner_errors[s]
+        entry["gate_restarts"] = sum(gate_restarts[s])
+        entry["gate_restart_runs"] = sum(1 for n in gate_restarts[s] if n)
         entry["runtime_per_run_s"] = _num(np.mean(seconds[s]))
         entry["cpu_per_run_s"] = _num(np.mean(cpu[s]))
         entry["steps_to_accuracy"] = {}
@@ -830,6 +853,10 @@ def markdown(summary: dict, command: str) -> str:
     if summary.get("mavlink_problem"):
         lines += ["", "**This geometry cannot be flown over MAVLink** (`robustloc demo`, `sim` and `serve` refuse it; "
                   f"docs/configuration.md): {summary['mavlink_problem']}. The comparison has no MAVLink and runs it."]
+    gate = gate_restart_text({s: (e.get("gate_restarts", 0), e.get("gate_restart_runs", 0), summary["runs"])
+                              for s, e in per.items()})
+    if gate:
+        lines += ["", f"**The estimator restarted** (summary.json's gate_restarts, gate_restart_runs): {gate}."]
     crashed = [(s, e) for s, e in per.items() if e["estimator_exceptions"]]
     if crashed:
         lines += ["", "**Estimator or planner exceptions** (the run drove on blind after the exception and counts as "

@@ -516,10 +516,11 @@ def test_a_run_counts_the_gates_restarts_that_the_estimator_warns_of_elsewhere(t
     assert counted.gate_restarts == alone.gate_restarts and counted.rows == alone.rows
 
 
-def test_compare_with_heavy_outliers_says_the_gates_restarts_once_per_strategy(tmp_path, capfd, caplog):
+def test_compare_with_heavy_outliers_says_the_gates_restarts_once_with_each_strategys_count(tmp_path, capfd, caplog):
     """``robustloc compare`` over two worker processes: no warning per restart (the workers'
-    stderr), one line per strategy with the count (the runs' own, as one process counts
-    them) instead, none with --quiet."""
+    stderr), nor one per strategy: one line naming the strategies with their counts (the
+    runs' own, as one process counts them), the same in summary.md, each strategy's count in
+    summary.json; none with --quiet."""
     from robustloc.sim.compare import CompareConfig, run_all
 
     scenario = _half_outliers(tmp_path)
@@ -537,13 +538,32 @@ def test_compare_with_heavy_outliers_says_the_gates_restarts_once_per_strategy(t
     assert "the gate refused" not in capfd.readouterr().err
     scn = load_scenario(str(scenario))
     results = run_all(CompareConfig(scenario=scn, strategies=strategies, runs=3, steps=scn.steps))
-    expected = []
+    counts = {}
     for s in strategies:
         n = [r.gate_restarts for r in results if r.spec.strategy == s]
         assert sum(n) > 0
-        expected.append(f"outliers-50, {s}: the gate refused most new bearings and the estimate restarted from its "
-                        f"records {sum(n)} times, in {sum(1 for k in n if k)} of 3 runs")
-    assert said() == expected * 2   # the CLI's comparison, then this one's (the same runs)
+        counts[s] = (sum(n), sum(1 for k in n if k))
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert {s: (e["gate_restarts"], e["gate_restart_runs"]) for s, e in summary["strategies"].items()} == counts
+    groups: dict[tuple[int, int], list[str]] = {}
+    for s, n in counts.items():
+        groups.setdefault(n, []).append(s)
+    text = ("the gate refused most new bearings and the estimate restarted from its records, in 2 of 2 strategies: "
+            + "; ".join(f"{', '.join(names)} {n} times in {k} of 3 runs" for (n, k), names in groups.items()))
+    assert said() == [f"outliers-50: {text}"] * 2   # the CLI's comparison, then this one's (the same runs)
+    md = (tmp_path / "out" / "summary.md").read_text()
+    assert md.count("the gate refused") == 1 and f"{text}." in md
+
+
+def test_the_gates_restarts_are_said_once_grouping_the_strategies_with_the_same_counts():
+    """Strategies with the same (restarts, runs with one, runs) are named together in merge
+    order, the others each with their own; those without a restart are counted, not named."""
+    from robustloc.sim.report import gate_restart_text
+
+    assert gate_restart_text({"a": (0, 0, 4), "b": (0, 0, 4)}) is None
+    assert gate_restart_text({"a": (6, 4, 4), "r": (0, 0, 4), "b": (1, 1, 4), "c": (6, 4, 4)}) == (
+        "the gate refused most new bearings and the estimate restarted from its records, in 3 of 4 strategies: "
+        "a, c 6 times in 4 of 4 runs; b 1 time in 1 of 4 runs")
 
 
 @pytest.mark.parametrize("flag,value", [("--runs", "100000000000"), ("--steps", "1000000000"), ("--jobs", "100000")])
