@@ -303,7 +303,7 @@ def simulate_run(spec: RunSpec) -> RunResult:
     """Drive one run of ``spec.steps`` rounds and return one row per round (1..steps) and one
     path row per (round, vehicle) (module docstring: the fleet's lockstep rounds). The
     estimator's gate restarts are counted in the result (:attr:`RunResult.gate_restarts`) and
-    said once per strategy (:func:`robustloc.sim.compare.gate_restart_lines`), not logged one by one."""
+    said once for the scenario (:func:`robustloc.sim.compare.gate_restart_lines`), not logged one by one."""
     with gate_restarts_counted():
         return _simulate_run(spec)
 

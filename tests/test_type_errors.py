@@ -33,6 +33,13 @@ def test_kind_text_names_the_kind_then_the_value(value, text):
     assert kind_text(value) == text
 
 
+def test_kind_text_in_jsons_words_calls_a_table_an_object_and_nothing_else_differs():
+    assert kind_text({"a": 1}, json=True) == "the object {'a': 1}"
+    assert refused_text({"a": 1}, str, json=True) == "the object {'a': 1}" and refused_text("x", str, json=True) == "'x'"
+    for value in ("1", True, 2.5, [1], None):
+        assert kind_text(value, json=True) == kind_text(value)
+
+
 def test_kind_text_keeps_a_long_value_to_one_short_line():
     text = kind_text("x\n" * 500)
     assert text.startswith("the string 'x\\nx") and text.endswith("(1502 characters)") and "\n" not in text
