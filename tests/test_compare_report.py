@@ -308,7 +308,8 @@ def _compare_stderr(tmp_path, *flags) -> str:
 def test_quiet_keeps_estimator_warnings_off_stderr_in_workers_too(tmp_path):
     # the scenario makes the estimator's gate restart, which the comparison warns of once (shown
     # without --quiet) ...
-    assert "WARNING robustloc.sim.compare: outliers, posterior-d: the gate refused" in _compare_stderr(tmp_path)
+    assert re.search(r"WARNING robustloc.sim.compare: outliers: the gate refused .* in 1 of 1 strategies: "
+                     r"posterior-d \d+ times? in \d of 2 runs$", _compare_stderr(tmp_path), re.M)
     # ... and --quiet keeps them off stderr, in process and in spawned workers
     assert "WARNING" not in _compare_stderr(tmp_path, "--quiet")
     assert "WARNING" not in _compare_stderr(tmp_path, "--quiet", "--jobs", "2")
