@@ -37,6 +37,12 @@ BURST = 12_000   # bearings: three batches' worth (DRAIN_BATCH), or six queues' 
 SHALLOW = 2048   # inputs: a queue the burst overfills, so that it pushes back
 REORDER_WINDOW = 10.0   # s of the vehicle's clock (see the burst test's config)
 CHUNK = 1000     # bearings of the burst stamped at one instant (see the burst test)
+#: inputs: the stall test's queue, four batches (DRAIN_BATCH) deep. Full, it holds the service
+#: behind and the link's thread waiting for room through the stall as the default MAX_QUEUE
+#: (65 536) does, for a quarter of the inputs flooded in and drained. The endless flood keeps
+#: the default: the time a heartbeat waits in the full queue is what it tells the rule by
+#: (docs/testing.md, "The stall test's queue")
+STALL_QUEUE = 4 * daemon.DRAIN_BATCH
 
 
 def open_pair() -> ZenohPair:
@@ -274,7 +280,7 @@ def test_a_vehicle_silent_during_an_endless_flood_is_lost_within_timeout_plus_gr
         pair.a.close()
 
 
-def test_a_worker_stall_past_timeout_plus_grace_while_behind_is_not_the_vehicles_silence(tmp_path):
+def test_a_worker_stall_past_timeout_plus_grace_while_behind_is_not_the_vehicles_silence(tmp_path, monkeypatch):
     """The other side of the negative control: the vehicle (pymavlink codec over Zenoh) goes
     on heartbeating at 5 Hz while the flood holds the service behind, and the worker stalls
     in an update for longer than heartbeat_timeout + backlog_grace (a loaded machine). Its
@@ -282,6 +288,7 @@ def test_a_worker_stall_past_timeout_plus_grace_while_behind_is_not_the_vehicles
     undecoded in the link's inbox; but they arrived: no loss, no heartbeat back."""
     timeout, grace = 1.0, 2.0
     stall = timeout + grace + 2.0
+    monkeypatch.setattr(daemon, "MAX_QUEUE", STALL_QUEUE)
     pair = open_zenoh_pair()
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0,
                            heartbeat_timeout=timeout, backlog_grace=grace)
