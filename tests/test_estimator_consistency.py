@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robustloc.errors import InputError
+from robustloc.errors import InputError, RobustlocError
 from robustloc.graphs import estimator as E
 from robustloc.graphs.batch import batch_optimum
 from robustloc.graphs.models import MotionNoise, azimuth, motion_step, uniform_std, wrap_angle
@@ -28,8 +28,21 @@ _spec.loader.exec_module(grid)
 SIGMA = uniform_std(math.radians(10.0))
 
 
+def _no_bound(*_args, **_kwargs):
+    raise RobustlocError("not computed here")
+
+
+def _simulate(case, seed, config=None, batch=True) -> dict:
+    """``grid.simulate`` without the bound it computes after the run (``marginal_at``: the
+    whole graph's marginal at the truth, 4-5 % of a run's CPU), which no test here reads: the
+    driver's own fallback (``crlb`` nan) in its place. The run and its estimator are as they were."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(grid, "marginal_at", _no_bound)
+        return grid.simulate(case, seed, config or E.EstimatorConfig(), batch=batch)
+
+
 def _runs(case, seeds, config=None, batch=True):
-    return [grid.simulate(case, s, config or E.EstimatorConfig(), batch=batch) for s in seeds]
+    return [_simulate(case, s, config, batch=batch) for s in seeds]
 
 
 @pytest.mark.parametrize("name,per_run", [
@@ -67,7 +80,7 @@ def _estimator_after(case, seed, config=None):
 
     E.GraphEstimator.__init__ = spy
     try:
-        grid.simulate(case, seed, config or E.EstimatorConfig(), batch=False)
+        _simulate(case, seed, config, batch=False)
     finally:
         E.GraphEstimator.__init__ = real
     return holder["est"]
