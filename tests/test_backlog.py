@@ -39,7 +39,7 @@ REORDER_WINDOW = 10.0   # s of the vehicle's clock (see the burst test's config)
 CHUNK = 1000     # bearings of the burst stamped at one instant (see the burst test)
 #: inputs: the stall test's queue, four batches (DRAIN_BATCH) deep. Full, it holds the service
 #: behind and the link's thread waiting for room through the stall as the default MAX_QUEUE
-#: (65 536) does, for a quarter of the inputs flooded in and drained. The endless flood keeps
+#: (65 536) does, a quarter of the inputs flooded in before the stall. The endless flood keeps
 #: the default: the time a heartbeat waits in the full queue is what it tells the rule by
 #: (docs/testing.md, "The stall test's queue")
 STALL_QUEUE = 4 * daemon.DRAIN_BATCH
