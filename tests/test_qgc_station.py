@@ -87,6 +87,12 @@ def qgc_beside_the_service(tmp_path, **config):
             qgc.close()
 
 
+def _accepted(qgc, command: int) -> None:
+    """The rover's COMMAND_ACK of QGC's ``command``: ACCEPTED."""
+    ack = qgc.ack(command)
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ack
+
+
 def _journaled(svc, control: str) -> None:
     """The vehicle's latest control event in the journal (a real SQLite file) is ``control``,
     within 5 s (the journal's writer may still be at it)."""
@@ -115,8 +121,7 @@ def test_qgc_go_to_location_while_the_service_drives_pauses_it_and_stands(tmp_pa
         deadline = time.monotonic() + 20
         while vs.control != "paused-by-operator" and time.monotonic() < deadline:
             qgc.go_to(goal)
-            ack = qgc.ack(M.MAV_CMD_DO_REPOSITION)
-            assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ack
+            _accepted(qgc, M.MAV_CMD_DO_REPOSITION)
             wait_until(lambda: vs.control == "paused-by-operator", 1.0)
         assert vs.control == "paused-by-operator", "QGC's go-to was not seen"
         assert "reports a guided target" in vs.control_reason, vs.control_reason
@@ -132,8 +137,7 @@ def test_qgc_hold_then_go_to_location_from_hold_stays_the_operators_until_resume
     with qgc_beside_the_service(tmp_path, max_steps=400) as (svc, sitl, qgc, pair):
         vs = svc.core.vehicles[1]
         qgc.set_mode(HOLD)
-        ack = qgc.ack(M.MAV_CMD_DO_SET_MODE)
-        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ack
+        _accepted(qgc, M.MAV_CMD_DO_SET_MODE)
         assert wait_until(lambda: vs.control == "paused-by-operator", 5), vs.control
         _journaled(svc, "paused-by-operator")
         _stands(svc, lambda: sitl.state().mode == HOLD)
@@ -141,8 +145,7 @@ def test_qgc_hold_then_go_to_location_from_hold_stays_the_operators_until_resume
         here = sitl.state().believed
         goal = (here[0] - 0.3, here[1] + 0.4)
         qgc.go_to(goal)
-        ack = qgc.ack(M.MAV_CMD_DO_REPOSITION)
-        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ack
+        _accepted(qgc, M.MAV_CMD_DO_REPOSITION)
         assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 15), sitl.state()
         assert sitl.state().mode == GUIDED
         _stands(svc, lambda: math.dist(sitl.state().believed[:2], goal) < 0.02 and vs.control == "paused-by-operator")
@@ -158,14 +161,12 @@ def test_qgc_disarm_pauses_and_its_arm_does_not_hand_back(tmp_path):
     with qgc_beside_the_service(tmp_path, max_steps=400) as (svc, sitl, qgc, pair):
         vs = svc.core.vehicles[1]
         qgc.arm(False)
-        ack = qgc.ack(M.MAV_CMD_COMPONENT_ARM_DISARM)
-        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ack
+        _accepted(qgc, M.MAV_CMD_COMPONENT_ARM_DISARM)
         assert wait_until(lambda: vs.control == "paused-by-operator", 5), vs.control
         _journaled(svc, "paused-by-operator")
         _stands(svc, lambda: not sitl.state().armed)
         qgc.arm(True)   # the operator arms it again: still the operator's
-        ack = qgc.ack(M.MAV_CMD_COMPONENT_ARM_DISARM)
-        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ack
+        _accepted(qgc, M.MAV_CMD_COMPONENT_ARM_DISARM)
         assert wait_until(lambda: sitl.state().armed, 5)
         _stands(svc, lambda: sitl.state().armed and vs.control == "paused-by-operator")
         reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
