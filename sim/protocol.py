@@ -810,22 +810,38 @@ class Rover(RoverMotion):
         if msg.current != 2:
             self.mission.on_item(msg, wall, self._asker)
             return
-        if msg.command != M.MAV_CMD_NAV_WAYPOINT:
-            self._reply(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
-                                                    M.MAV_MISSION_UNSUPPORTED, getattr(msg, "mission_type", 0)))
-            return
-        ok = self._guided_goto(telemetry.north_east(msg.x * 1e-7, msg.y * 1e-7, self.origin), wall)
-        self._reply(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
-                                                M.MAV_MISSION_ACCEPTED if ok else M.MAV_MISSION_ERROR,
-                                                getattr(msg, "mission_type", 0)))
+        self._guided_waypoint(msg, msg.x * 1e-7, msg.y * 1e-7, wall)
 
     def _on_mission_item(self, msg: Any, wall: float) -> None:
-        """MISSION_ITEM (lat, lon in degrees): an item of an upload."""
+        """MISSION_ITEM (lat, lon in degrees): an item of an upload, or with current = 2 the
+        same guided waypoint as a MISSION_ITEM_INT's (GCS_Common.cpp handle_mission_item
+        converts it first, AP_Mission::convert_MISSION_ITEM_to_MISSION_ITEM_INT: a latitude
+        or longitude out of range is MAV_MISSION_INVALID_PARAM5_X or _PARAM6_Y); older ground
+        stations send it so (DroidPlanner's and Tower's ``MavLinkModes.setGuidedMode``)."""
         if msg.current != 2:
             self.mission.on_item(msg, wall, self._asker)
-        else:
-            self._reply(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
-                                                    M.MAV_MISSION_UNSUPPORTED, getattr(msg, "mission_type", 0)))
+            return
+        lat, lon = float(msg.x), float(msg.y)
+        refused = M.MAV_MISSION_INVALID_PARAM5_X if not abs(lat) <= 90 else \
+            M.MAV_MISSION_INVALID_PARAM6_Y if not abs(lon) <= 180 else None
+        if refused is not None:
+            self._mission_ack(msg, refused)
+            return
+        self._guided_waypoint(msg, lat, lon, wall)
+
+    def _guided_waypoint(self, msg: Any, lat: float, lon: float, wall: float) -> None:
+        """A guided waypoint at (``lat``, ``lon``) deg: a NAV_WAYPOINT is driven to in GUIDED
+        (``handle_guided_request``), MISSION_ACK ACCEPTED, ERROR if refused; any other command
+        UNSUPPORTED; on the asking link."""
+        if msg.command != M.MAV_CMD_NAV_WAYPOINT:
+            self._mission_ack(msg, M.MAV_MISSION_UNSUPPORTED)
+            return
+        ok = self._guided_goto(telemetry.north_east(lat, lon, self.origin), wall)
+        self._mission_ack(msg, M.MAV_MISSION_ACCEPTED if ok else M.MAV_MISSION_ERROR)
+
+    def _mission_ack(self, msg: Any, result: int) -> None:
+        self._reply(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result,
+                                                getattr(msg, "mission_type", 0)))
 
     def _on_mission_count(self, msg: Any, wall: float) -> None:
         self.mission.on_count(msg, wall, self._asker)

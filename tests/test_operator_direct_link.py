@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from conftest import free_port, open_zenoh_pair, query_json, wait_until
 from robustloc.bridges import keys
 from robustloc.bridges.autopilot import GUIDED, RTL
-from robustloc.bridges.geodesy import local_to_geodetic
+from robustloc.bridges.geodesy import geodetic_to_local, local_to_geodetic
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.sim.ardupilot import POSITION_ONLY_MASK
@@ -52,22 +52,28 @@ def station_beside_the_service(tmp_path, seed: int = 7, station: int = 255, **co
         pair.a.close()
 
 
-def _send_goto(gcs, kind: str, goal, origin) -> None:
-    """What a ground station sends for "fly to here" at ``goal`` (m, LOCAL_NED)."""
+def _send_goto(gcs, kind: str, goal, origin) -> tuple[float, float]:
+    """What a ground station sends for "fly to here" at ``goal`` (m, LOCAL_NED); returns the
+    point it names (m, LOCAL_NED): a float MISSION_ITEM's degrees are float32, which round
+    a latitude near 35° to 4e-6° (0.4 m)."""
     lat, lon = local_to_geodetic(goal[0], goal[1], origin[0], origin[1])
     lat_i, lon_i = int(round(lat * 1e7)), int(round(lon * 1e7))
     if kind == "mission-item":      # MAVProxy guided, Mission Planner Fly To Here, QGC go-to
         gcs.mav.mission_item_int_send(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, 2, 1,
                                       0, 0, 0, 0, lat_i, lon_i, 0, 0)
+    elif kind == "mission-item-float":   # DroidPlanner, Tower: MISSION_ITEM, lat and lon in float degrees
+        gcs.mav.mission_item_send(1, 1, 0, M.MAV_FRAME_GLOBAL, M.MAV_CMD_NAV_WAYPOINT, 2, 1, 0, 0, 0, 0, lat, lon, 0)
+        return geodetic_to_local(float(np.float32(lat)), float(np.float32(lon)), origin[0], origin[1])
     elif kind == "global":
         gcs.mav.set_position_target_global_int_send(0, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
                                                     POSITION_ONLY_MASK, lat_i, lon_i, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     else:
         gcs.mav.set_position_target_local_ned_send(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
                                                    goal[0], goal[1], 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    return goal[0], goal[1]
 
 
-@pytest.mark.parametrize("kind", ["mission-item", "global", "local"])
+@pytest.mark.parametrize("kind", ["mission-item", "mission-item-float", "global", "local"])
 def test_a_fly_to_here_over_the_stations_own_link_pauses_the_vehicle_and_stands(tmp_path, kind):
     """Every way of giving the destination is seen by the destination the rover reports; the
     guided waypoint's MISSION_ACK went to the station's link only, unheard."""
@@ -88,7 +94,7 @@ def test_a_fly_to_here_over_the_stations_own_link_pauses_the_vehicle_and_stands(
         health = keys.service_queryable("robustloc", "health")   # a snapshot, refreshed by the worker
         assert wait_until(lambda: query_json(pair.b, health)["vehicles_paused_by_operator"] == [1], 5)
         sent = c["command.target"], c["command.target_resent"]
-        _send_goto(gcs, kind, goal, sitl.rover.origin)   # the operator's last word stands
+        goal = _send_goto(gcs, kind, goal, sitl.rover.origin)   # the operator's last word stands
         assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 15), sitl.state()
         t0 = time.monotonic()
         while time.monotonic() - t0 < STANDS:

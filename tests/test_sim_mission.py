@@ -40,7 +40,7 @@ from robustloc.sim import mission as mission_module
 from robustloc.sim.protocol import Rover
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
-from robustloc.sim.telemetry import DEFAULT_ORIGIN, latlon
+from robustloc.sim.telemetry import DEFAULT_ORIGIN, latlon, north_east
 from test_operator import MAVPROXY, _beside_mavproxy, _close, _commands, _say
 from test_sim_mavproxy import Lines
 
@@ -411,3 +411,35 @@ def test_a_plans_speed_is_its_own_rtl_drives_at_rtl_speed_and_a_mode_change_rese
                                                                  target[0], target[1], 0, 0, 0, 0, 0, 0, 0, 0, 0), 41.0)
     assert rover.busy
     assert rover.leg.duration_us == pytest.approx(1e6 * math.dist(rover.belief, target) / cruise, rel=0.05)
+
+
+def test_a_float_mission_item_with_current_2_is_a_guided_waypoint_as_ardupilot_converts_it():
+    """GCS_Common.cpp handle_mission_item turns a MISSION_ITEM (float degrees) into a
+    MISSION_ITEM_INT before anything else (AP_Mission::convert_MISSION_ITEM_to_MISSION_ITEM_INT),
+    so current = 2 is the same guided waypoint: driven to in GUIDED, ACCEPTED; ERROR outside
+    GUIDED; a latitude or longitude out of range INVALID_PARAM5_X / _PARAM6_Y, nothing driven.
+    The SITL answered every one UNSUPPORTED and stayed where it was."""
+    rover, wire = Rover(PAPER, seed=1), _Wire()
+    rover.transports.append(wire)
+    rover.start(0.0)
+    gcs = _station()
+    lat, lon = latlon(np.array(WAYPOINTS[0]), rover.origin)
+
+    def waypoint(lat_deg, lon_deg, wall):
+        _give(rover, gcs, gcs.mission_item_encode(1, 1, 0, M.MAV_FRAME_GLOBAL, M.MAV_CMD_NAV_WAYPOINT, 2, 1, 0, 0, 0,
+                                                  0, lat_deg, lon_deg, 0.0, M.MAV_MISSION_TYPE_MISSION), wall)
+        ack = wire.of("MISSION_ACK")[-1]
+        assert ack.target_system == 255
+        return ack.type
+
+    assert waypoint(lat, lon, 1.0) == M.MAV_MISSION_ERROR and rover.guided_target is None   # MANUAL: refused
+    assert rover.set_mode(GUIDED)
+    for bad, why in ((91.0, M.MAV_MISSION_INVALID_PARAM5_X), (math.nan, M.MAV_MISSION_INVALID_PARAM5_X)):
+        assert waypoint(bad, lon, 1.1) == why and rover.guided_target is None
+    assert waypoint(lat, 181.0, 1.2) == M.MAV_MISSION_INVALID_PARAM6_Y and rover.guided_target is None
+    assert waypoint(lat, lon, 1.3) == M.MAV_MISSION_ACCEPTED
+    # the point the float32 degrees name (within 0.4 m of the waypoint at this latitude)
+    named = north_east(float(np.float32(lat)), float(np.float32(lon)), rover.origin)
+    assert rover.guided_target == pytest.approx(named, abs=1e-9)
+    assert rover.guided_target == pytest.approx(np.array(WAYPOINTS[0]), abs=0.4)
+    assert rover.leg is not None and rover.leg.belief_end == pytest.approx(named, abs=1e-9)
