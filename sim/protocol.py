@@ -131,6 +131,10 @@ class Rover(RoverMotion):
         self.speed_override: float | None = None  # MAV_CMD_DO_CHANGE_SPEED, m/s
         self.gcs_last_seen: float | None = None  # wall s
         self.failsafe_triggered = False
+        #: a mode change's HEARTBEAT is due (Rover::set_mode ``gcs().send_message(MSG_HEARTBEAT)``:
+        #: a pushed message, one bit per channel, sent by the next GCS update_send, so two mode
+        #: changes handled together show only the second); :meth:`service` sends it
+        self.heartbeat_pushed = False
         #: each link's stream rates (telemetry.Streams), by the transport's id; made at its first use
         self._streams: dict[int, telemetry.Streams] = {}
         self.origin = telemetry.DEFAULT_ORIGIN   # the EKF origin (lat deg, lon deg, alt m), set at start
@@ -199,6 +203,7 @@ class Rover(RoverMotion):
         self.armed = False
         self.speed_override = None
         self.failsafe_triggered = False
+        self.heartbeat_pushed = False
         self.gcs_last_seen = None
         self.boot_us = self.time_us
         self.reboots += 1
@@ -268,6 +273,9 @@ class Rover(RoverMotion):
             self.start(wall)
             return
         self._failsafe_check(wall)
+        if self.heartbeat_pushed:
+            self.heartbeat_pushed = False
+            self._send(self._build("HEARTBEAT"))
         rate = self.params["SIM_BRG_RATE"]
         if rate > 0 and self.leg is None:
             interval_us = int(1e6 / rate)
@@ -290,6 +298,8 @@ class Rover(RoverMotion):
         deadlines = [wall + 0.1]  # failsafe checked at 10 Hz, like Rover
         if self.booting_until is not None:
             return min(deadlines[0], self.booting_until)
+        if self.heartbeat_pushed:
+            return wall
         for streams in self._streams.values():
             deadlines.extend(streams.wall_deadlines())
         rate = self.params["SIM_BRG_RATE"]
@@ -483,9 +493,10 @@ class Rover(RoverMotion):
         self.speed_override = None   # each of Rover's modes starts from the parameters' speed
         if mode in (Mode.RTL, Mode.SMART_RTL):  # SMART_RTL has no recorded path here: straight home like RTL
             self._start_leg(self.home.copy(), LegKind.RTL)
-        # Rover says no word of a mode change it makes (Rover::set_mode): the heartbeat tells
+        # Rover says no word of a mode change it makes (Rover::set_mode): the heartbeat tells,
+        # at the next :meth:`service` (after the messages received with this one are handled)
         logger.info("mode %s%s", name, "" if reason == "GCS" else f" ({reason})")
-        self._send(self._build("HEARTBEAT"))
+        self.heartbeat_pushed = True
         if mode == Mode.AUTO:
             # a new plan, or one flown to its end, starts at its first item (ArduPilot's resume)
             if self._mission_plan != self.mission.changed or self.mission_seq >= len(self.mission.items):

@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from conftest import wait_until
 from robustloc.errors import ConfigError, InputError
-from robustloc.sim.ardupilot import GUIDED, HOLD, POSITION_ONLY_MASK
+from robustloc.sim.ardupilot import GUIDED, HOLD, MANUAL, POSITION_ONLY_MASK
 from robustloc.sim.params import default_params
 from robustloc.sim.protocol import BOOT_SECONDS, Rover
 from robustloc.sim.scenarios import PRESETS
@@ -834,13 +834,42 @@ def test_core_heartbeat_system_status_is_rovers():
     rover.start(0.0)
     status = lambda: rec.of("HEARTBEAT")[-1].system_status   # noqa: E731
     rover.set_mode(GUIDED)
+    rover.service(0.0)   # a mode change's heartbeat goes at the next service
     assert status() == M.MAV_STATE_ACTIVE
     rover.arm(True)
     assert status() == M.MAV_STATE_ACTIVE
     rover.set_mode(HOLD)
+    rover.service(0.0)
     assert status() == M.MAV_STATE_STANDBY
     rover.set_mode(GUIDED)
     rover.handle(_gcs_msg("heartbeat", M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0), 0.0)
     rover.service(5.0)    # no heartbeat of its GCS for 5 s: the failsafe's HOLD
     assert rover.failsafe_triggered and rover.mode == HOLD
     assert status() == M.MAV_STATE_CRITICAL
+
+
+def test_two_mode_changes_handled_together_show_in_one_heartbeat_the_second_as_rovers_pushed_heartbeat():
+    """Rover::set_mode pushes MSG_HEARTBEAT (one bit per channel, sent by the next
+    update_send): GUIDED, then MANUAL and GUIDED again in one received batch, gives one
+    heartbeat and it says GUIDED; MANUAL is never on the wire. Entering GUIDED again stops the
+    rover with no destination (ModeGuided::_enter: start_stop), so none is reported; a single
+    change's heartbeat goes at once, at the next service, before the next is due."""
+    rover = Rover(PAPER, seed=1)
+    rec = Recorder()
+    rover.transports.append(rec)
+    rover.start(0.0)
+    assert rover.set_mode(GUIDED) and rover.arm(True)
+    rover.service(0.0)
+    assert rover.next_wall_deadline(0.0) > 0.0   # nothing pushed is left
+    assert rover._guided_goto(np.array([0.5, 0.5]), 0.0) and rover.destination() is not None
+    sent = len(rec.msgs)
+    for mode in (MANUAL, GUIDED):
+        rover.handle(_gcs_msg("command_long", 1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                              mode, 0, 0, 0, 0, 0), 0.01)
+    assert [m.get_type() for m in rec.msgs[sent:]].count("HEARTBEAT") == 0   # pushed, not yet sent
+    assert rover.next_wall_deadline(0.01) == 0.01   # due now
+    rover.service(0.01)
+    beats = [m for m in rec.msgs[sent:] if m.get_type() == "HEARTBEAT"]
+    assert [b.custom_mode for b in beats] == [GUIDED]
+    assert rover.destination() is None and not rover.busy   # stopped, nothing to report
+    assert rover._build("POSITION_TARGET_GLOBAL_INT") is None
