@@ -701,6 +701,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             self._release_held(vs, now)
             if vs.link != Link.READY or self.mission != Mission.RUNNING or self.input_behind:
                 continue
+            self.destination_watch.watch_lapse(vs, now)
             if vs.reports.gate is not None:
                 # after an outage, its reported destination before any target (_send_target): no
                 # arrival or bearing timeout meanwhile; when the wait ends without a report, DestinationWatch.gate_open decides

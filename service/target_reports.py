@@ -25,6 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from robustloc.bridges.autopilot import GUIDED, MissionAck, MissionRequest, ReportedTarget
 from robustloc.bridges.geodesy import geodetic_to_local
 from robustloc.service.sources import MAX_OTHER_SYSTEMS
+from robustloc.service.telemetry_rates import RATE_SAMPLES, median_gap
 
 if TYPE_CHECKING:
     from robustloc.service.vehicles import VehicleState
@@ -39,6 +40,10 @@ TARGET_REPORT_M = 0.05
 TARGET_REPORT_REL = 1e-3
 #: the service's own targets remembered per vehicle until one it sent later is reported
 OWN_TARGETS = 64
+#: a vehicle streaming its destination has stopped when none came for this many of its
+#: report intervals (their median, over its last RATE_SAMPLES reports) plus REPORT_LAPSE_S
+REPORT_LAPSE_GAPS = 2.0
+REPORT_LAPSE_S = 0.25
 
 
 @dataclass
@@ -67,6 +72,11 @@ class TargetReports:
     gate_expects: bool = False
     #: system -> arrival (clock s) of the vehicle's last MISSION_REQUEST to it
     mission_requests: dict = field(default_factory=dict)
+    #: arrivals (clock s) of its latest reported destinations, for their interval (:meth:`DestinationWatch.watch_lapse`)
+    arrivals: deque = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))
+    #: the arrival of the last report before its reports stopped with the link up (the gate
+    #: then waits for the next one); None: no such wait
+    lapsed: float | None = None
     #: (station, arrival clock s) of an accepted MISSION_ACK to another station that followed
     #: no MISSION_REQUEST (a guided waypoint, or a clear of the plan) while the vehicle
     #: reports its destination: the next report tells which (:meth:`DestinationWatch.on_mission_ack`)
@@ -99,7 +109,7 @@ class TargetReports:
 
     def stop_waiting(self) -> None:
         """Nothing is left for a report to tell (out of GUIDED/armed, an operator's, handed back)."""
-        self.gate, self.ack_unexplained = None, None
+        self.gate, self.ack_unexplained, self.lapsed = None, None, None
 
 
 class DestinationWatch:
@@ -177,6 +187,8 @@ class DestinationWatch:
         if not core.config.target_reports:
             return
         r.last = arrived
+        r.arrivals.append(arrived)
+        r.lapsed = None
         if not core._watching(vs) or vs.mode != GUIDED or not r.own:
             return
         if rt.geodetic:
@@ -212,6 +224,27 @@ class DestinationWatch:
         core._taken_by_station(vs, f"it reports a guided target ({x:.2f}, {y:.2f}) m the service did not send "
                                    f"(its own: ({ox:.2f}, {oy:.2f}) m)")
 
+    def watch_lapse(self, vs: VehicleState, now: float) -> None:
+        """With its link up, a vehicle in GUIDED that has reported the service's destination
+        and then reports none for REPORT_LAPSE_GAPS of its report intervals (+ REPORT_LAPSE_S,
+        on the arrivals: ``VehicleState.arrived_last``) has most likely no destination:
+        Rover enters GUIDED stopped, with none to report, so its GUIDED was entered again and
+        the heartbeat did not show the mode between (Rover pushes one heartbeat for mode
+        changes handled together, and a radio may lose it). No target goes (the report gate)
+        until a report comes; none within ``heartbeat_timeout`` s is a takeover
+        (:meth:`gate_open`)."""
+        core, r = self._core, vs.reports
+        if not (core.config.target_reports and r.shown and r.own and r.gate is None and r.last is not None
+                and len(r.arrivals) >= 3 and vs.mode == GUIDED and vs.armed and core._watching(vs)):
+            return
+        gap = median_gap(list(r.arrivals))
+        if gap <= 0 or vs.arrived_last - r.last <= REPORT_LAPSE_GAPS * gap + REPORT_LAPSE_S:
+            return
+        r.lapsed, r.gate = r.last, vs.arrived_last + core.config.heartbeat_timeout
+        core.counters["vehicle.target_report_lapsed"] += 1
+        log.info("vehicle %d: no destination reported for %.1f s (every %.2f s before): no target until one is",
+                 vs.vehicle, vs.arrived_last - r.last, gap)
+
     def gate_open(self, vs: VehicleState, now: float) -> bool:
         """No wait for the vehicle's reported destination (:attr:`TargetReports.gate`) holds
         its targets back: none was set, or its time ran out without the report (then it is
@@ -232,6 +265,15 @@ class DestinationWatch:
             station, r.ack_unexplained, vs.resume_pending = r.ack_unexplained[0], None, False
             core._taken_by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted; no "
                                        "destination reported since to tell it from a clear of its plan)")
+            return False
+        if r.lapsed is not None:
+            # its reports stopped with the link up, none since: GUIDED entered again (a mode
+            # change the heartbeat did not show): its operator's
+            silent, r.lapsed, vs.resume_pending = vs.arrived_last - r.last, None, False
+            core.counters["vehicle.destination_cleared"] += 1
+            core._taken_by_station(vs, f"it reports no destination for {silent:.1f} s, having reported the "
+                                       "service's: its GUIDED was entered again (a mode change its heartbeat did "
+                                       "not show)")
             return False
         if r.gate_expects and (r.last is None or vs.back_wall is None or r.last < vs.back_wall):
             # no report at all from a vehicle that reported its destination before the outage:

@@ -30,15 +30,15 @@ STANDS = 3.0   # s the operator's choice must stand: past the arrival timeout an
 
 
 @contextlib.contextmanager
-def station_beside_the_service(tmp_path, seed: int = 7, station: int = 255, **config):
-    """The service driving a SITL rover (seeded ``seed``) over Zenoh, and a ground station
+def station_beside_the_service(tmp_path, seed: int = 7, station: int = 255, params: tuple = (), **config):
+    """The service driving a SITL rover (seeded ``seed``, parameters ``params``) over Zenoh, and a ground station
     (system ``station``) on the rover's own UDP link, which the service does not hear;
     yields (service, sitl, station, zenoh pair) once the mission has made three steps."""
     port = free_port("udp")
     pair = open_zenoh_pair()
     cfg = ServiceConfig(**{"vehicles": (1,), "max_steps": 0, "candidates": 36, "journal": str(tmp_path / "j.db"),
                            "arrival_timeout": 1.0, **config})
-    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=seed, lockstep=False,
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=seed, lockstep=False, params=params,
                                                          udp=(f"udpout:127.0.0.1:{port}",)), session=pair.b)
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=station, source_component=190)
     try:
