@@ -190,6 +190,25 @@ def split_frames(buf: bytes | bytearray | memoryview, final: bool = True) -> tup
     return chunks, i
 
 
+def split_datagram(held: bytes, data: bytes, mav: Any, dialect: ModuleType) -> tuple[list[Chunk], bytes]:
+    """Split one UDP datagram ``data`` into frames, as :func:`split_frames`, joined to the
+    incomplete frame ``held`` that ended the datagram before it (b"": none). A sender behind
+    a serial-to-UDP bridge sends what it read, so a frame may end in the next datagram; the
+    autopilot's and pymavlink's parsers read UDP as a stream and take it. ``held`` joins
+    ``data`` when that makes a first frame which ``mav`` decodes (its CRC holds: a known
+    message id); otherwise it is one TRUNCATED chunk and ``data`` is split alone, so a frame
+    that starts the datagram is never lost to a head cut short. Returns (chunks, the new
+    held: an incomplete frame at the end of ``data``, kept for the next datagram)."""
+    if held:
+        joined, used = split_frames(held + data, final=False)
+        if joined and joined[0].error is None and len(joined[0].data) > len(held) \
+                and decode_frame(mav, dialect, joined[0].data)[1] is None:
+            return joined, (held + data)[used:]
+    chunks, used = split_frames(data, final=False)
+    head = [Chunk(held, TRUNCATED)] if held else []
+    return head + chunks, data[used:]
+
+
 def classify_decode_error(frame: bytes, message: str) -> str:
     """Counter name for a pymavlink ``MAVError`` raised while decoding ``frame``."""
     text = message.lower()

@@ -31,7 +31,8 @@ import zenoh
 from pymavlink import mavutil
 
 from robustloc.bridges import keys
-from robustloc.bridges.framing import BAD_CRC, GARBAGE, TRUNCATED, UNKNOWN_ID, decode_frame, load_dialect, new_mavlink, split_frames
+from robustloc.bridges.framing import (BAD_CRC, GARBAGE, TRUNCATED, UNKNOWN_ID, decode_frame, load_dialect, new_mavlink,
+                                       split_datagram, split_frames)
 from robustloc.bridges.mavlink_link import OutPublisher
 from robustloc.errors import InputError, TransportError
 
@@ -185,7 +186,7 @@ class UdpRouter:
                 logger.debug("write to %s failed: %s", self.endpoint, exc)
 
     def _read_endpoint(self) -> None:
-        pending = bytearray()
+        pending, held = bytearray(), b""
         while not self._stop.is_set():
             fd = getattr(self._conn, "fd", None)
             try:
@@ -214,8 +215,8 @@ class UdpRouter:
                 pending.extend(data)
                 chunks, used = split_frames(pending, final=False)
                 del pending[:used]
-            else:
-                chunks, _ = split_frames(data, final=True)
+            else:   # a frame may end in the next datagram: the end held for it
+                chunks, held = split_datagram(held, bytes(data), self._checker, self._dialect)
             for chunk in chunks:
                 self._forward_from_endpoint(chunk.data, chunk.error)
 

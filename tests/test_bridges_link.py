@@ -10,7 +10,7 @@ import time
 import pytest
 from conftest import wait_until
 
-from robustloc.bridges.framing import split_frames
+from robustloc.bridges.framing import TRUNCATED, load_dialect, split_datagram, split_frames
 from robustloc.bridges.mavlink_link import LATE_ACCEPT, LATE_FRAME, FrameDelay, MavlinkLink, new_mavlink
 from robustloc.errors import InputError, TransportError
 
@@ -113,6 +113,28 @@ def test_several_frames_in_one_sample_are_split(links):
     vehicle.send_raw(blob)
     assert gcs.recv_match("HEARTBEAT", timeout=5.0) is not None
     assert gcs.recv_match("SYSTEM_TIME", timeout=5.0) is not None
+
+
+def test_a_datagram_completes_the_frame_the_one_before_cut_only_when_its_crc_holds():
+    """split_datagram, the router's UDP reader: a held head joined to the next datagram when
+    that decodes; else the head is one TRUNCATED and the datagram is split alone."""
+    mav = new_mavlink(1, 1)
+    dialect = load_dialect("ardupilotmega")
+    beat = bytes(mav.heartbeat_encode(10, 3, 0, 15, 4).pack(mav))
+    other = bytes(mav.system_time_encode(1, 2).pack(mav))
+    chunks, held = split_datagram(b"", beat[:7], mav, dialect)
+    assert chunks == [] and held == beat[:7]                       # incomplete: held, not counted yet
+    chunks, held = split_datagram(held, beat[7:] + other[:3], mav, dialect)
+    assert [(c.data, c.error) for c in chunks] == [(beat, None)] and held == other[:3]
+    chunks, held = split_datagram(beat[:9], other, mav, dialect)   # a head the next does not complete
+    assert [(c.data, c.error) for c in chunks] == [(beat[:9], TRUNCATED), (other, None)] and held == b""
+    bad = bytearray(beat)
+    bad[-1] ^= 0xFF
+    chunks, held = split_datagram(bytes(bad[:7]), bytes(bad[7:]) + other, mav, dialect)   # joined, CRC fails
+    assert chunks[0].error == TRUNCATED and chunks[-1].data == other and held == b""
+    unknown = _unknown_id_frame()
+    chunks, held = split_datagram(unknown[:6], unknown[6:], mav, dialect)   # no CRC to check: not joined
+    assert chunks[0].error == TRUNCATED and held == b""
 
 
 def test_callback_errors_do_not_kill_the_link(links):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 import subprocess
 import sys
 import threading
@@ -220,3 +221,34 @@ def test_cli_bridge_without_zenoh_endpoints_says_nothing_can_reach_it(capsys):
     assert "(a vehicle there); zenoh peer, listen [], connect [] - nothing outside this process can reach it: " \
            "give --zenoh-listen or --zenoh-connect" in printed.err, printed.err
     assert json.loads(printed.out)["to_endpoint"] == 0
+
+
+def test_a_frame_split_over_two_datagrams_is_joined_and_a_truncated_one_loses_nothing_after_it(zenoh_session):
+    """A vehicle behind a serial-to-UDP bridge (socat, a telemetry radio's UDP output) sends
+    what it read, so a frame can end in the next datagram: ArduPilot's and pymavlink's
+    parsers read UDP as a byte stream and take it. The router joins it when the next datagram
+    completes a frame whose CRC holds; a datagram cut short that the next does not complete
+    is one ``truncated``, and the whole frame after it goes through."""
+    port = free_port("udp")
+    mav = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    beat = lambda mode: bytes(mav.heartbeat_encode(10, 3, 0, mode, 4).pack(mav))  # noqa: E731
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        with MavlinkLink(zenoh_session, 1, side="gcs", source_system=255, source_component=190) as gcs, \
+                UdpRouter(zenoh_session, 1, f"udpin:127.0.0.1:{port}", endpoint_role="vehicle") as router:
+            split = beat(15)
+            for part in (split[:7], split[7:]):           # one frame over two datagrams
+                vehicle.sendto(part, ("127.0.0.1", port))
+            hb = gcs.recv_match("HEARTBEAT", timeout=5.0)
+            assert hb is not None and hb.custom_mode == 15, router.stats
+            time_frame = bytes(mav.system_time_encode(1, 2).pack(mav))
+            vehicle.sendto(beat(4)[:9], ("127.0.0.1", port))   # cut short, never completed
+            vehicle.sendto(time_frame + beat(0), ("127.0.0.1", port))
+            assert gcs.recv_match("SYSTEM_TIME", timeout=5.0) is not None, router.stats
+            hb = gcs.recv_match("HEARTBEAT", timeout=5.0)
+            assert hb is not None and hb.custom_mode == 0, router.stats
+            stats = router.stats
+            assert (stats["from_endpoint"], stats["truncated"], stats["bad_crc"], stats["garbage"]) == (3, 1, 0, 0), \
+                stats
+    finally:
+        vehicle.close()
