@@ -704,10 +704,18 @@ class Rover(RoverMotion):
         return M.MAV_RESULT_ACCEPTED if self._guided_goto(target, wall) else M.MAV_RESULT_FAILED
 
     def _on_set_mode(self, msg: Any, wall: float) -> None:
-        # legacy SET_MODE: no ack message exists for it; the heartbeat shows the result
-        if msg.target_system not in (0, self.system) or not msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        """The SET_MODE message (Mission Planner's and older stations' mode change), as
+        GCS_Common.cpp handle_set_mode answers it: a COMMAND_ACK whose ``command`` is the
+        message's id, 11 (ArduPilot's own comment calls it improper: no command 11 exists),
+        to the asker on its link; ACCEPTED, FAILED when the mode is refused, DENIED without
+        MAV_MODE_FLAG_CUSTOM_MODE_ENABLED (``_set_mode_common``)."""
+        if msg.target_system not in (0, self.system):
             return
-        self.set_mode(int(msg.custom_mode))
+        if not msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            result = M.MAV_RESULT_DENIED
+        else:
+            result = M.MAV_RESULT_ACCEPTED if self.set_mode(int(msg.custom_mode)) else M.MAV_RESULT_FAILED
+        self._ack(msg, M.MAVLINK_MSG_ID_SET_MODE, result)
 
     def _on_request_data_stream(self, msg: Any, wall: float) -> None:
         for streams in self._asking_streams():   # the asking channel's rates, as Rover's

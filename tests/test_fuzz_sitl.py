@@ -80,7 +80,8 @@ sitl_spec = st.one_of(
     st.tuples(st.just("set_mode_msg"), st.integers(0, 2**32 - 1).filter(lambda m: m not in ALLOWED_MODES)),
 )
 
-COMMANDS = ("arm", "set_mode_cmd", "set_mode_cmd_noflag", "speed", "unknown_cmd")
+#: each gets one COMMAND_ACK, not ACCEPTED (SET_MODE too: ArduPilot acks it as command 11)
+COMMANDS = ("arm", "set_mode_cmd", "set_mode_cmd_noflag", "speed", "unknown_cmd", "set_mode_msg")
 
 
 def good_target(gcs, dx: float = 0.01):

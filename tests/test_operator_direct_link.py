@@ -30,26 +30,38 @@ STANDS = 3.0   # s the operator's choice must stand: past the arrival timeout an
 
 
 @contextlib.contextmanager
-def station_beside_the_service(tmp_path, seed: int = 7, station: int = 255, params: tuple = (), **config):
-    """The service driving a SITL rover (seeded ``seed``, parameters ``params``) over Zenoh, and a ground station
-    (system ``station``) on the rover's own UDP link, which the service does not hear;
-    yields (service, sitl, station, zenoh pair) once the mission has made three steps."""
-    port = free_port("udp")
+def stations_beside_the_service(tmp_path, systems=(255,), seed: int = 7, params: tuple = (), **config):
+    """The service driving a SITL rover (seeded ``seed``, parameters ``params``) over Zenoh, and
+    one ground station per system id in ``systems``, each on a UDP link of its own to the rover,
+    which the service does not hear; yields (service, sitl, [stations], zenoh pair) once the
+    mission has made three steps."""
+    ports = [free_port("udp") for _ in systems]
     pair = open_zenoh_pair()
     cfg = ServiceConfig(**{"vehicles": (1,), "max_steps": 0, "candidates": 36, "journal": str(tmp_path / "j.db"),
                            "arrival_timeout": 1.0, **config})
     sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=seed, lockstep=False, params=params,
-                                                         udp=(f"udpout:127.0.0.1:{port}",)), session=pair.b)
-    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=station, source_component=190)
+                                                         udp=tuple(f"udpout:127.0.0.1:{p}" for p in ports)),
+                       session=pair.b)
+    stations = [mavutil.mavlink_connection(f"udpin:127.0.0.1:{p}", source_system=s, source_component=190)
+                for p, s in zip(ports, systems)]
     try:
         with Service(cfg, session=pair.a) as svc, sitl:
-            assert gcs.wait_heartbeat(timeout=10)
+            assert all(gcs.wait_heartbeat(timeout=10) for gcs in stations)
             assert wait_until(lambda: svc.core.vehicles[1].steps >= 3, 30), "the mission did not start"
-            yield svc, sitl, gcs, pair
+            yield svc, sitl, stations, pair
     finally:
-        gcs.close()
+        for gcs in stations:
+            gcs.close()
         pair.b.close()
         pair.a.close()
+
+
+@contextlib.contextmanager
+def station_beside_the_service(tmp_path, seed: int = 7, station: int = 255, params: tuple = (), **config):
+    """:func:`stations_beside_the_service` with one station (system ``station``); yields
+    (service, sitl, station, zenoh pair)."""
+    with stations_beside_the_service(tmp_path, (station,), seed, params, **config) as (svc, sitl, stations, pair):
+        yield svc, sitl, stations[0], pair
 
 
 def _send_goto(gcs, kind: str, goal, origin) -> tuple[float, float]:

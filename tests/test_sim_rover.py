@@ -873,3 +873,23 @@ def test_two_mode_changes_handled_together_show_in_one_heartbeat_the_second_as_r
     assert [b.custom_mode for b in beats] == [GUIDED]
     assert rover.destination() is None and not rover.busy   # stopped, nothing to report
     assert rover._build("POSITION_TARGET_GLOBAL_INT") is None
+
+
+def test_the_set_mode_message_is_acked_as_command_11_as_ardupilot_does():
+    """GCS_Common.cpp handle_set_mode: a COMMAND_ACK with ``command`` = 11 (the message's id)
+    to the asker: ACCEPTED, FAILED for a mode refused, DENIED without the custom-mode flag
+    (the mode unchanged). The SITL answered nothing."""
+    rover = Rover(PAPER, seed=1)
+    rec = Recorder()
+    rover.transports.append(rec)
+    rover.start(0.0)
+
+    def set_mode(base_mode, mode):
+        rover.handle(_gcs_msg("set_mode", 1, base_mode, mode), 0.1)
+        ack = rec.of("COMMAND_ACK")[-1]
+        assert (ack.command, ack.target_system) == (M.MAVLINK_MSG_ID_SET_MODE, 255), ack
+        return ack.result
+
+    assert set_mode(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD) == M.MAV_RESULT_ACCEPTED and rover.mode == HOLD
+    assert set_mode(0, GUIDED) == M.MAV_RESULT_DENIED and rover.mode == HOLD
+    assert set_mode(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 99) == M.MAV_RESULT_FAILED and rover.mode == HOLD
