@@ -1,0 +1,65 @@
+"""Hostile MAVLink on a driven vehicle's own Zenoh key (``robustloc/1/mavlink/out``), from a
+peer of its own, while the service drives the SITL rover: heartbeats saying MANUAL, disarmed,
+from system 0 (the broadcast id, no vehicle's), from another system claiming the autopilot's
+component, as MAVLink 1 frames, and a flood of 5 000 of them. None is the vehicle's (its
+system and component are ``SYSID_THISMAV`` and ``autopilot_component``), so none pauses it,
+each is counted, and the vehicle's own heartbeat is never lost behind the flood. The
+framing faults (bad CRC, truncated, unknown id, split samples): tests/test_bridges_link.py,
+tests/test_bridges_router.py; signing's wrong key and replay: tests/test_bridges_signing.py."""
+
+from __future__ import annotations
+
+import zenoh
+from pymavlink.dialects.v10 import ardupilotmega as M1
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from conftest import open_zenoh_pair, wait_until, zenoh_config
+from robustloc.bridges import keys
+from robustloc.bridges.autopilot import MANUAL
+from robustloc.service.config import ServiceConfig
+from robustloc.service.daemon import Service
+from robustloc.sim.scenarios import PRESETS
+from robustloc.sim.sitl import SitlConfig, SitlVehicle
+
+
+def _manual_disarmed(mav) -> bytes:
+    """An ArduPilot Rover's heartbeat, MANUAL and disarmed, packed by ``mav`` (its ids, its MAVLink version)."""
+    return bytes(mav.heartbeat_encode(M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                      M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL, M.MAV_STATE_STANDBY).pack(mav))
+
+
+def test_impostor_heartbeats_and_a_flood_on_the_vehicles_key_change_nothing_and_are_counted(tmp_path):
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"),
+                           heartbeat_timeout=2.0)
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=3, lockstep=False), session=pair.b)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs, c = svc.core.vehicles[1], svc.core.counters
+            assert wait_until(lambda: vs.steps >= 3, 30), "the mission did not start"
+            peer = zenoh.open(zenoh_config(connect=(pair.endpoint,)))
+            try:
+                assert wait_until(lambda: list(peer.info.peers_zid()), 10)
+                pub = peer.declare_publisher(keys.mavlink_out("robustloc", 1),
+                                             congestion_control=zenoh.CongestionControl.BLOCK)
+                frames = {"system 0": _manual_disarmed(M.MAVLink(None, srcSystem=0, srcComponent=1)),
+                          "system 7 as component 1": _manual_disarmed(M.MAVLink(None, srcSystem=7, srcComponent=1)),
+                          "MAVLink 1, system 7": _manual_disarmed(M1.MAVLink(None, srcSystem=7, srcComponent=1))}
+                steps = vs.steps
+                for frame in frames.values():
+                    pub.put(frame)
+                for _ in range(5_000):
+                    pub.put(frames["system 0"])
+                # each counted as another system's (the MAVLink 1 frame too), none taken as the vehicle's
+                assert wait_until(lambda: c["mavlink.wrong_system"] >= 5_003, 60), c["mavlink.wrong_system"]
+                assert wait_until(lambda: vs.steps >= steps + 3, 60), "the mission did not go on"
+                assert vs.control == "service", vs.control_reason
+                assert c["vehicle.paused_by_operator"] == 0 and c["vehicle.heartbeat_lost"] == 0, dict(c)
+                assert {0, 7} <= vs.other_systems, vs.other_systems
+                assert sitl.state().armed and sitl.state().mode != MANUAL
+                pub.undeclare()
+            finally:
+                peer.close()
+    finally:
+        pair.b.close()
+        pair.a.close()
