@@ -113,6 +113,17 @@ def _stands(svc, check) -> None:
         time.sleep(0.05)
 
 
+def _resumed(svc, pair) -> None:
+    """``{"command": "resume", "vehicle": 1}`` on the mission key: accepted, and the mission
+    goes on (two more steps, the service's vehicle again)."""
+    vs = svc.core.vehicles[1]
+    reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
+    assert reply["ok"], reply
+    steps = vs.steps
+    assert wait_until(lambda: vs.steps >= steps + 2, 30), "the mission did not go on"
+    assert vs.control == "service"
+
+
 def test_qgc_go_to_location_while_the_service_drives_pauses_it_and_stands(tmp_path):
     with qgc_beside_the_service(tmp_path, max_steps=400) as (svc, sitl, qgc, pair):
         vs = svc.core.vehicles[1]
@@ -149,11 +160,7 @@ def test_qgc_hold_then_go_to_location_from_hold_stays_the_operators_until_resume
         assert wait_until(lambda: math.dist(sitl.state().believed[:2], goal) < 0.02, 15), sitl.state()
         assert sitl.state().mode == GUIDED
         _stands(svc, lambda: math.dist(sitl.state().believed[:2], goal) < 0.02 and vs.control == "paused-by-operator")
-        reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
-        assert reply["ok"], reply
-        steps = vs.steps
-        assert wait_until(lambda: vs.steps >= steps + 2, 30), "the mission did not go on"
-        assert vs.control == "service"
+        _resumed(svc, pair)
         _journaled(svc, "service")
 
 
@@ -169,10 +176,7 @@ def test_qgc_disarm_pauses_and_its_arm_does_not_hand_back(tmp_path):
         _accepted(qgc, M.MAV_CMD_COMPONENT_ARM_DISARM)
         assert wait_until(lambda: sitl.state().armed, 5)
         _stands(svc, lambda: sitl.state().armed and vs.control == "paused-by-operator")
-        reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
-        assert reply["ok"], reply
-        steps = vs.steps
-        assert wait_until(lambda: vs.steps >= steps + 2, 30), "the mission did not go on"
+        _resumed(svc, pair)
 
 
 def test_qgc_behind_the_services_zenoh_link_is_heard_and_its_go_to_stands(tmp_path):

@@ -21,12 +21,11 @@ import threading
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from conftest import query_json, wait_until
-from robustloc.bridges import keys
+from conftest import wait_until
 from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL
 from robustloc.bridges.mavlink_link import MavlinkLink
 from test_operator_direct_link import station_beside_the_service, stations_beside_the_service
-from test_qgc_station import _journaled, _stands
+from test_qgc_station import _journaled, _resumed, _stands
 
 
 def _set_mode_long(gcs, mode: int) -> bytes:
@@ -152,9 +151,5 @@ def test_two_stations_one_takes_the_other_puts_it_back_in_guided_still_the_opera
         assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ack
         _stands(svc, lambda: sitl.state().mode == GUIDED and vs.control == "paused-by-operator")
         _journaled(svc, "paused-by-operator")
-        reply = query_json(pair.b, keys.service_queryable("robustloc", "mission"), {"command": "resume", "vehicle": 1})
-        assert reply["ok"], reply
-        steps = vs.steps
-        assert wait_until(lambda: vs.steps >= steps + 2, 30), "the mission did not go on"
-        assert vs.control == "service"
+        _resumed(svc, pair)
         _journaled(svc, "service")
