@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from robustloc.errors import WireError, kind_text, refused_text, shown
+from robustloc.errors import InputError, WireError, kind_text, refused_text, shown, unique_names
 
 SCHEMA_VERSION = 1
 
@@ -121,8 +121,9 @@ def _reject_constant(name: str) -> float:
     raise MessageError(f"non-finite number {name} is not allowed in a message")
 
 
-#: one decoder made once (json.loads with an option builds a new JSONDecoder on every call)
-_DECODE = json.JSONDecoder(parse_constant=_reject_constant).decode
+#: one decoder made once (json.loads with an option builds a new JSONDecoder on every call);
+#: a name given twice is refused, as the service's requests are (which azimuth is meant?)
+_DECODE = json.JSONDecoder(parse_constant=_reject_constant, object_pairs_hook=unique_names).decode
 
 
 def _loads(data: bytes | bytearray | memoryview | str, kind: str) -> dict[str, Any]:
@@ -133,6 +134,8 @@ def _loads(data: bytes | bytearray | memoryview | str, kind: str) -> dict[str, A
         raise MessageError(f"{kind}: payload is not UTF-8: {exc}") from exc
     except json.JSONDecodeError as exc:
         raise MessageError(f"{kind}: payload is not JSON: {exc}") from exc
+    except InputError as exc:   # a name given twice
+        raise MessageError(f"{kind}: payload {exc}") from exc
     except RecursionError as exc:   # nesting deeper than the interpreter's stack: a few KiB of "["
         raise MessageError(f"{kind}: payload is nested too deeply to decode") from exc
     if not isinstance(obj, dict):

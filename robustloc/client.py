@@ -65,12 +65,15 @@ def register(sub: Any) -> None:
 
 
 def parse_changes(items: list[str]) -> dict[str, Any]:
-    """``["candidates=90", "criterion=lookahead-d"]`` -> ``{"candidates": 90, "criterion": "lookahead-d"}``."""
+    """``["candidates=90", "criterion=lookahead-d"]`` -> ``{"candidates": 90, "criterion": "lookahead-d"}``;
+    ConfigError for a key given twice (which value is meant is the user's to say)."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, text = item.partition("=")
         if not sep or not key:
             raise ConfigError(f"config set takes KEY=VALUE, got {item!r}")
+        if key in out:   # the service refuses a name given twice; so does its client, before sending
+            raise ConfigError(f"config set names {key!r} twice: give each key once")
         try:
             out[key] = json.loads(text)
         except ValueError:

@@ -116,3 +116,16 @@ def refused_text(value: object, expected: type | tuple[type, ...], json: bool = 
     not (a wrong type: "got the number 1"); a boolean is never of a numeric type here."""
     numeric = isinstance(value, bool) and not (isinstance(expected, type) and issubclass(expected, bool))
     return shown(value) if isinstance(value, expected) and not numeric else kind_text(value, json)
+
+
+def unique_names(pairs: list[tuple[str, object]]) -> dict[str, object]:
+    """A JSON object's ``object_pairs_hook`` (``json.JSONDecoder(object_pairs_hook=...)``):
+    the object as a dict, InputError when a name repeats (``{"azimuth": 0.3, "azimuth":
+    2.0}``): which of two values is meant is the sender's to say, not the last one's to win.
+    The requests on the queryables and every wire message are decoded with it."""
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        seen: set[str] = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise InputError(f"key {shown(dup)} appears more than once")
+    return obj

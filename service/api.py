@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from robustloc.errors import ConfigError, RobustlocError, StorageError, one_line, shown
+from robustloc.errors import ConfigError, RobustlocError, StorageError, one_line, shown, unique_names
 from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.failsafe_watch import NOT_RESUMED
@@ -589,19 +589,8 @@ def _no_constant(name: str) -> float:
     raise ValueError(f"non-finite number {name} is not allowed")
 
 
-def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    """An object of a request, refused when a name repeats: which of two values a change
-    means is the sender's to say, not the last one's to win."""
-    obj = dict(pairs)
-    if len(obj) != len(pairs):
-        seen: set[str] = set()
-        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
-        raise ValueError(f"key {shown(dup)} appears more than once")
-    return obj
-
-
 #: one decoder made once for the config and mission requests
-_DECODE_REQUEST = json.JSONDecoder(parse_constant=_no_constant, object_pairs_hook=_no_duplicate_keys).decode
+_DECODE_REQUEST = json.JSONDecoder(parse_constant=_no_constant, object_pairs_hook=unique_names).decode
 
 #: mission commands that take control away, so only make the service do less: the daemon's
 #: worker takes them at its next step, ahead of the inputs queued before them

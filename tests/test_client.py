@@ -45,6 +45,12 @@ def test_client_reads_and_commands_the_service(tmp_path, capsys):
             assert code == 0 and cfg["candidates"] == 90 and cfg["criterion"] == "uncertainty-d"
             code, _, err = client(capsys, ep, "config", "set", "candidates=-1")
             assert code == 1 and "candidates" in err
+            # a key given twice: refused by the client, one line, before anything is sent
+            # (the service refuses such a request too; the last value must not win)
+            refused = svc.core.counters["rejected.config"]
+            code, _, err = client(capsys, ep, "config", "set", "candidates=45", "candidates=180")
+            assert code == 1 and err.count("\n") == 1 and "names 'candidates' twice" in err, err
+            assert svc.core.counters["rejected.config"] == refused
             code, (cfg,), _ = client(capsys, ep, "config", "get")
             assert cfg["candidates"] == 90
             code, (mission,), _ = client(capsys, ep, "mission", "start")
@@ -79,6 +85,8 @@ def test_parse_changes():
         "candidates": 90, "criterion": "lookahead-d", "guard": False}
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         parse_changes(["candidates"])
+    with pytest.raises(ConfigError, match="names 'candidates' twice"):
+        parse_changes(["candidates=90", "candidates=90"])
 
 
 def test_watch_with_nothing_to_watch_says_so_or_gives_up(capsys, monkeypatch):

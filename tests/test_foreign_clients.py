@@ -599,3 +599,53 @@ def test_a_bearing_with_a_field_of_the_wrong_type_is_refused_naming_it_as_the_lo
     finally:
         pair.b.close()
         pair.a.close()
+
+
+def test_hostile_json_bearings_are_refused_each_with_its_reason_and_never_journaled(tmp_path):
+    """A client bug's bearings over real Zenoh, each otherwise valid: a name given twice
+    (``"azimuth"``, each value valid: which is meant?), a BOM, invalid UTF-8 in a string,
+    NaN, 1e400, a 2**70 vehicle, ``-0`` as the vehicle, 10 000 levels of nesting in an unknown
+    field, an empty payload. Each is refused, counted once under rejected.bearing, its reason
+    one line on diagnostics naming what is wrong, and nothing of it is journaled; the valid
+    bearing sent after them is used."""
+    good = json.loads(Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world", sigma=0.1, seq=1).to_bytes())
+    text = json.dumps(good)
+    hostile = {
+        text[:-1] + ', "azimuth": 2.0}': "undecodable: bearing: payload key 'azimuth' appears more than once",
+        text[:-1] + ', "vehicle": 1}': "undecodable: bearing: payload key 'vehicle' appears more than once",
+        "\ufeff" + text: "undecodable: bearing: payload is not JSON",
+        text.replace('"world"', '"wor\udcffld"'): "undecodable: bearing: payload is not UTF-8",
+        text.replace('"azimuth": 0.5', '"azimuth": NaN'): "non-finite number NaN",
+        text.replace('"sigma": 0.1', '"sigma": 1e400'): "undecodable: bearing: field 'sigma'",
+        text.replace('"vehicle": 1', f'"vehicle": {2**70}'): "undecodable: bearing: field 'vehicle'",
+        text.replace('"vehicle": 1', '"vehicle": -0'): "vehicle 0 published on vehicle 1's key",
+        text[:-1] + ', "x": ' + "[" * 10_000 + "]" * 10_000 + "}": "undecodable: bearing: payload is nested too deeply",
+        "": "undecodable: bearing: payload is not JSON",
+    }
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0)
+    diagnostics: list[dict] = []
+    sub = pair.b.declare_subscriber(keys.diagnostics("robustloc"),
+                                    lambda s: diagnostics.append(json.loads(s.payload.to_bytes())))
+    try:
+        with Service(config, session=pair.a) as svc:
+            link = registered_vehicle(pair.b, svc)
+            for payload in hostile:
+                pair.b.put(keys.bearing("robustloc", 1), payload.encode("utf-8", "surrogateescape"))
+            pair.b.put(keys.bearing("robustloc", 1), text.encode())
+            state_key = keys.service_queryable("robustloc", "state")
+            assert wait_until(lambda: query_json(pair.b, state_key)["counters"].get("bearing.accepted") == 1, 20)
+            assert query_json(pair.b, state_key)["counters"].get("rejected.bearing") == len(hostile)
+            assert [(e.payload["seq"], e.payload["azimuth"]) for e in svc.journal.events(("bearing",))] == [(1, 0.5)]
+            # diagnostics carries each reason, one line each (a burst is coalesced: the newest 50)
+            assert wait_until(lambda: diagnostics and diagnostics[-1]["counters"].get("rejected.bearing") == len(hostile),
+                              10)
+            reasons = [r["reason"] for r in diagnostics[-1]["last_rejections"] if r["key"] == "bearing"]
+            assert len(reasons) == len(hostile), reasons
+            for reason, expected in zip(reasons, hostile.values()):
+                assert expected in reason and "\n" not in reason, (expected, reason)
+            link.close()
+    finally:
+        sub.undeclare()
+        pair.b.close()
+        pair.a.close()
