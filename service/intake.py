@@ -24,7 +24,7 @@ import dataclasses
 import math
 
 from robustloc.bridges.messages import Bearing, MessageError
-from robustloc.errors import one_line, shown
+from robustloc.errors import SHOWN_CHARS, one_line, shown
 from robustloc.graphs.criteria import covariance_criteria
 from robustloc.graphs.models import uniform_std
 from robustloc.graphs.records import BEARING_STD_MAX
@@ -172,12 +172,12 @@ class BearingIntake:
             else:   # the same bearing's key with another value: never lets it replace the first
                 self.counters["bearing.conflict"] += 1
                 self._refuse_bearing(b.vehicle,
-                    f"vehicle {b.vehicle} {b.sensor} seq {b.seq} at {b.time:.3f} s is already "
+                    f"{_who(b)} at {b.time:.3f} s is already "
                     f"journaled with another azimuth ({known:.6f} rad): conflict, refused")
             return
         if len(vs.held) >= MAX_HELD and b.time > vs.telemetry_time + 1e-9:   # before the scan of what waits
             self.counters["bearing.held_full"] += 1
-            self._refuse_bearing(b.vehicle, f"vehicle {b.vehicle} {shown(b.sensor)} seq {b.seq}: {MAX_HELD} "
+            self._refuse_bearing(b.vehicle, f"{_who(b)}: {MAX_HELD} "
                                             "bearings stamped ahead of its telemetry already wait for it: refused")
             return
         if vs.held and any(bearing_key(h.sensor, h.seq, h.time, h.azimuth) == key for _w, h in vs.held):
@@ -249,7 +249,7 @@ class BearingIntake:
                 if lead > allowed:
                     self.counters["bearing.ahead_of_telemetry"] += 1
                     self._refuse_bearing(b.vehicle,
-                        f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp still "
+                        f"{_who(b)}: timestamp still "
                         f"{_seconds(lead)} s ahead of its telemetry after {_seconds(wait)} s "
                         f"(> {_seconds(allowed)} s, its telemetry period + {HOLD_LEAD} s): refused")
                 else:
@@ -413,7 +413,7 @@ class BearingIntake:
         else:
             tell = (f"more than its bearing can tell at {least:.3g} m (the least range the estimate allows) with "
                     f"a sigma of at most {PLACEMENT_SIGMA_MAX:.3g} rad")
-        who = f"vehicle {b.vehicle} {b.sensor} seq {b.seq}: timestamp {_seconds(b.time)} s"
+        who = f"{_who(b)}: timestamp {_seconds(b.time)} s"
         error = bound - (0.0 if late is None else late[2])
         if late is not None and math.isinf(late[2]):
             self.counters["bearing.late_off_pose"] += 1
@@ -499,6 +499,14 @@ def _reach(vs: VehicleState) -> float:
     return HOLD_LEAD + (vs.telemetry_period() or UNKNOWN_TELEMETRY_PERIOD)
 
 
+def _who(b: Bearing) -> str:
+    """A bearing as its refusal names it, ``vehicle 1 goniometer seq 17``: a sensor's name
+    longer than SHOWN_CHARS or not printable is :func:`shown` (named, not echoed), so the
+    reason after it (a conflict, a lead, a placement) is kept whole within REASON_CHARS."""
+    name = b.sensor if len(b.sensor) <= SHOWN_CHARS and b.sensor.isprintable() else shown(b.sensor)
+    return f"vehicle {b.vehicle} {name} seq {b.seq}"
+
+
 def _unix_clock_hint(b: Bearing, before_first_position: bool = False) -> str:
     """The end of a refusal of a Unix-stamped bearing for its time: where its stamp fell on the
     vehicle's boot clock, and the usual cause (the sensor's clock off the autopilot's GPS time);
@@ -507,7 +515,7 @@ def _unix_clock_hint(b: Bearing, before_first_position: bool = False) -> str:
     also = ("taken before the service heard the vehicle (the cache of a sensor started before the "
             "service: nothing places it), or " if before_first_position else "")
     return (f" (mapped through its SYSTEM_TIME to {_seconds(b.time)} s on its boot clock): {also}is the "
-            f"clock of sensor {b.sensor!r} synchronised with the autopilot's GPS time?")
+            f"clock of sensor {shown(b.sensor)} synchronised with the autopilot's GPS time?")
 
 
 def _seconds(t: float, decimals: int = 3) -> str:

@@ -5,6 +5,7 @@ UDP) sending the SITL rover somewhere else, and Zenoh gets with odd selectors an
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import threading
@@ -647,5 +648,39 @@ def test_hostile_json_bearings_are_refused_each_with_its_reason_and_never_journa
             link.close()
     finally:
         sub.undeclare()
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_sensor_with_a_long_name_is_refused_with_the_reason_whole(tmp_path):
+    """A client bug names its sensor with 2 000 characters (its config dumped into the
+    field) and re-uses a bearing's (sensor, seq, time) with another azimuth, then sends a
+    bearing still ahead of the telemetry after its wait: each refusal, on diagnostics and in
+    health's bearings_refused, names the sensor short and keeps what is wrong ("conflict",
+    "ahead of its telemetry") within the reason's length, instead of 400 characters of name."""
+    name = "cfg{" + "x" * 2000 + "}"
+    first = Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world", sigma=0.1, sensor=name, seq=1)
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0)
+    try:
+        with Service(config, session=pair.a) as svc:
+            link = registered_vehicle(pair.b, svc)
+            key, health_key = keys.bearing("robustloc", 1), keys.service_queryable("robustloc", "health")
+            pair.b.put(key, first.to_bytes())
+            pair.b.put(key, dataclasses.replace(first, azimuth=0.7).to_bytes())   # its key, another value
+            assert wait_until(lambda: svc.core.counters["bearing.conflict"] == 1, 20)
+            pair.b.put(key, dataclasses.replace(first, time=4.0, seq=2).to_bytes())   # 2 s ahead, after its wait too
+            assert wait_until(lambda: svc.core.counters["bearing.ahead_of_telemetry"] == 1, 20)
+            reasons = [r.reason for r in list(svc.core.rejections) if r.key == "bearing"]
+            assert len(reasons) == 2, reasons
+            assert "conflict, refused" in reasons[0] and "ahead of its telemetry" in reasons[1], reasons
+            for reason in reasons:
+                assert reason.startswith("vehicle 1 'cfg{xxx") and "(2007 characters)" in reason, reason
+                assert len(reason) < 300 and "... (" not in reason.partition("(2007 characters)")[2], reason
+            refused = query_json(pair.b, health_key)["bearings_refused"]["1"]
+            assert refused["since_accepted"] == 2 and refused["last"] == reasons[1], refused
+            assert [e.payload["azimuth"] for e in svc.journal.events(("bearing",))] == [0.5]
+            link.close()
+    finally:
         pair.b.close()
         pair.a.close()
