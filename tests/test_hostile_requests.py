@@ -405,3 +405,26 @@ def test_a_zenoh_config_file_that_sets_the_message_bound_keeps_its_value(tmp_pat
     assert json.loads(make_config(ZenohSettings(config_file=str(own)), bound).get_json(MAX_MESSAGE_KEY)) == 5_000_000
     # every other process's session keeps Zenoh's default (1 GiB)
     assert json.loads(make_config(ZenohSettings()).get_json(MAX_MESSAGE_KEY)) == 1 << 30
+
+
+def test_a_number_a_float_cannot_hold_is_refused_not_read_as_zero_or_infinity(tmp_path):
+    """``{"step": 1e-400}`` asks for a step below a millimetre, which is refused like
+    ``4.9e-324``; Python's JSON reads it as 0.0, which for ``step`` means the scenario's step
+    (and for ``covariance_budget`` no budget): it must be refused, not taken as 0. The same
+    for ``1e400``, named as written. Each: one line, counted, nothing changed or journaled."""
+    with served(tmp_path, names=("state", "config")) as (svc, client):
+        core, key = svc.core, keys.service_queryable("robustloc", "config")
+        ok, body = _reply(client, key, b'{"step": 0.5, "covariance_budget": 0.25}')
+        assert ok and body["ok"] is True and core.config.step == 0.5
+        config, events = core.config, core.journal.appended
+        for text in ("1e-400", "-1E-400", "0.1e-330", "1e400", "-1e400"):
+            for name in ("step", "covariance_budget"):
+                n = core.counters["rejected.config"]
+                ok, body = _reply(client, key, ('{"%s": %s}' % (name, text)).encode())
+                error = _refusal(body)
+                assert f"number {text!r} is" in error and "float's range" in error, error
+                assert wait_until(lambda: core.counters["rejected.config"] == n + 1, 5), (name, text)
+                assert core.config == config and core.journal.appended == events, (name, text)
+        # zero written as zero is zero: the scenario's step, taken
+        ok, body = _reply(client, key, b'{"step": 0e-400}')
+        assert ok and body["ok"] is True and body["changed"] is True and core.config.step == 0.0
