@@ -606,9 +606,9 @@ def test_hostile_json_bearings_are_refused_each_with_its_reason_and_never_journa
     """A client bug's bearings over real Zenoh, each otherwise valid: a name given twice
     (``"azimuth"``, each value valid: which is meant?), a BOM, invalid UTF-8 in a string,
     NaN, 1e400, a 2**70 vehicle, ``-0`` as the vehicle, 10 000 levels of nesting in an unknown
-    field, an empty payload. Each is refused, counted once under rejected.bearing, its reason
-    one line on diagnostics naming what is wrong, and nothing of it is journaled; the valid
-    bearing sent after them is used."""
+    field, an empty payload, an optional field given as null. Each is refused, counted once
+    under rejected.bearing, its reason one line on diagnostics naming what is wrong, and
+    nothing of it is journaled; the valid bearing sent after them is used."""
     good = json.loads(Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world", sigma=0.1, seq=1).to_bytes())
     text = json.dumps(good)
     hostile = {
@@ -622,6 +622,7 @@ def test_hostile_json_bearings_are_refused_each_with_its_reason_and_never_journa
         text.replace('"vehicle": 1', '"vehicle": -0'): "vehicle 0 published on vehicle 1's key",
         text[:-1] + ', "x": ' + "[" * 10_000 + "]" * 10_000 + "}": "undecodable: bearing: payload is nested too deeply",
         "": "undecodable: bearing: payload is not JSON",
+        text.replace('"clock": "boot"', '"clock": null'): "field 'clock' must be one of ('boot', 'unix'), got null",
     }
     pair = open_zenoh_pair()
     config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0)
