@@ -31,7 +31,7 @@ from robustloc.bridges.zenoh_session import (
     open_session,
     settings_from_args,
 )
-from robustloc.errors import ConfigError, RobustlocError, TransportError
+from robustloc.errors import ConfigError, InputError, RobustlocError, TransportError, float_as_written
 
 MISSION_COMMANDS = ("start", "pause", "resume", "stop", "status")
 RETRY = 0.05   # s between gets while the session is still meeting the service
@@ -66,7 +66,8 @@ def register(sub: Any) -> None:
 
 def parse_changes(items: list[str]) -> dict[str, Any]:
     """``["candidates=90", "criterion=lookahead-d"]`` -> ``{"candidates": 90, "criterion": "lookahead-d"}``;
-    ConfigError for a key given twice (which value is meant is the user's to say)."""
+    ConfigError for a key given twice (which value is meant is the user's to say) and for a
+    number a float cannot hold (:func:`robustloc.errors.float_as_written`)."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, text = item.partition("=")
@@ -75,7 +76,9 @@ def parse_changes(items: list[str]) -> dict[str, Any]:
         if key in out:   # the service refuses a name given twice; so does its client, before sending
             raise ConfigError(f"config set names {key!r} twice: give each key once")
         try:
-            out[key] = json.loads(text)
+            out[key] = json.loads(text, parse_float=float_as_written)
+        except InputError as exc:   # 1e-400 would be sent as 0 (for step: the scenario's step)
+            raise ConfigError(f"config set {key}: {exc}") from exc
         except ValueError:
             out[key] = text
     if not out:

@@ -8,6 +8,7 @@ below rather than inventing new roots.
 from __future__ import annotations
 
 import datetime
+import math
 
 
 class RobustlocError(Exception):
@@ -129,3 +130,17 @@ def unique_names(pairs: list[tuple[str, object]]) -> dict[str, object]:
         dup = next(k for k, _ in pairs if k in seen or seen.add(k))
         raise InputError(f"key {shown(dup)} appears more than once")
     return obj
+
+
+def float_as_written(text: str) -> float:
+    """A JSON number literal as a float (``json.JSONDecoder(parse_float=...)``), InputError
+    when the float is not the number written: past a float's range (``1e400``, read as inf)
+    or not zero below it (``1e-400``, read as 0, which for ``step`` or ``covariance_budget``
+    means another thing: the scenario's step, no budget). The requests on the queryables and
+    ``robustloc client config set`` read their numbers with it."""
+    value = float(text)
+    if math.isinf(value):
+        raise InputError(f"number {shown(text)} is beyond a float's range")
+    if value == 0.0 and any(c in "123456789" for c in text.lower().partition("e")[0]):
+        raise InputError(f"number {shown(text)} is below a float's range (it would be read as 0)")
+    return value

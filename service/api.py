@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from robustloc.errors import ConfigError, RobustlocError, StorageError, one_line, shown, unique_names
+from robustloc.errors import (ConfigError, RobustlocError, StorageError, float_as_written, one_line, shown,
+                              unique_names)
 from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.failsafe_watch import NOT_RESUMED
@@ -589,20 +590,8 @@ def _no_constant(name: str) -> float:
     raise ValueError(f"non-finite number {name} is not allowed")
 
 
-def _float_as_written(text: str) -> float:
-    """A request's number literal as a float, refused when it is not the number written: past
-    a float's range (``1e400``, read as inf) or non-zero below it (``1e-400``, read as 0, which
-    for ``step`` or ``covariance_budget`` means another thing: the scenario's step, no budget)."""
-    value = float(text)
-    if math.isinf(value):
-        raise ValueError(f"number {shown(text)} is beyond a float's range")
-    if value == 0.0 and any(c in "123456789" for c in text.lower().partition("e")[0]):
-        raise ValueError(f"number {shown(text)} is below a float's range (it would be read as 0)")
-    return value
-
-
 #: one decoder made once for the config and mission requests
-_DECODE_REQUEST = json.JSONDecoder(parse_constant=_no_constant, parse_float=_float_as_written,
+_DECODE_REQUEST = json.JSONDecoder(parse_constant=_no_constant, parse_float=float_as_written,
                                    object_pairs_hook=unique_names).decode
 
 #: mission commands that take control away, so only make the service do less: the daemon's

@@ -50,6 +50,9 @@ def test_client_reads_and_commands_the_service(tmp_path, capsys):
             refused = svc.core.counters["rejected.config"]
             code, _, err = client(capsys, ep, "config", "set", "candidates=45", "candidates=180")
             assert code == 1 and err.count("\n") == 1 and "names 'candidates' twice" in err, err
+            # a step of 1e-400 m, which a float reads as 0 (the scenario's step): refused so too
+            code, _, err = client(capsys, ep, "config", "set", "step=1e-400")
+            assert code == 1 and err.count("\n") == 1 and "number '1e-400' is below a float's range" in err, err
             assert svc.core.counters["rejected.config"] == refused
             code, (cfg,), _ = client(capsys, ep, "config", "get")
             assert cfg["candidates"] == 90
@@ -87,6 +90,9 @@ def test_parse_changes():
         parse_changes(["candidates"])
     with pytest.raises(ConfigError, match="names 'candidates' twice"):
         parse_changes(["candidates=90", "candidates=90"])
+    with pytest.raises(ConfigError, match="below a float's range"):
+        parse_changes(["step=1e-400"])
+    assert parse_changes(["step=0e-400", "covariance_budget=5e-324"]) == {"step": 0.0, "covariance_budget": 5e-324}
 
 
 def test_watch_with_nothing_to_watch_says_so_or_gives_up(capsys, monkeypatch):
