@@ -75,7 +75,7 @@ from robustloc.service.journal import (
 )
 from robustloc.service.recovery import ProgressHook
 from robustloc.service.vehicles import Link
-from robustloc.service.queryables import Queryables
+from robustloc.service.queryables import JSON, Queryables, refuse, reply_json
 from robustloc.service.snapshots import LatestSamples, Snapshots
 from robustloc.service.watches import LinkTrouble, OtherServices
 from robustloc.service.worker import WAKE, WATCHDOG, CommandOrder, Inputs, Requests, Watchdog
@@ -547,7 +547,7 @@ class Service:
         # miss detection without heartbeats: sequence numbers, so the cache works without
         # Zenoh timestamping
         self.publishers[topic] = zenoh.ext.declare_advanced_publisher(
-            self.session, key, cache=zenoh.ext.CacheConfig(depth), publisher_detection=True,
+            self.session, key, encoding=JSON, cache=zenoh.ext.CacheConfig(depth), publisher_detection=True,
             sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None))
         self.queryables.declare(self.session, key, lambda q, topic=topic, key=key: self.latest.answer(topic, key, q))
 
@@ -656,8 +656,8 @@ class Service:
             # for the worker (the lane would hold each until its turn); the reply is the one the
             # worker gave it (an ordinary reply, {"ok": false, ...})
             why = unread_refusal(name, size)
-            query.reply(keys.service_queryable(self.config.prefix, name),
-                        json.dumps({"ok": False, "error": why}).encode())
+            reply_json(query, keys.service_queryable(self.config.prefix, name),
+                       json.dumps({"ok": False, "error": why}).encode())
             query.drop()
             self.inputs.put_nowait(("refused", name, why))   # counted by the worker, which owns the counters
             return
@@ -668,7 +668,7 @@ class Service:
                 body = self.health()
             else:
                 body = self.snapshots.read(name)
-            query.reply(keys.service_queryable(self.config.prefix, name), json.dumps(body).encode())
+            reply_json(query, keys.service_queryable(self.config.prefix, name), json.dumps(body).encode())
             return
         problems = self.worker_problems()
         if problems:   # nobody would answer it: say so now, and do nothing
@@ -689,7 +689,7 @@ class Service:
 
     def _refuse_query(self, name: str, query: zenoh.Query, problems: list[str]) -> None:
         why = f"service/{name}: not answered, nothing done: {'; '.join(problems)}"
-        query.reply_err(json.dumps({"ok": False, "error": why}).encode())
+        refuse(query, why)
         query.drop()
         self.inputs.put_nowait(("refused", name, why))
 
@@ -755,7 +755,7 @@ class Service:
                 if item[4] is None or self.requests.take(item[4]) is not None:   # (None: taken already, waiting)
                     why = f"service/{item[1]}: not answered, nothing done: the service is stopping"
                     try:
-                        item[2].reply_err(json.dumps({"ok": False, "error": why}).encode())
+                        refuse(item[2], why)
                         item[2].drop()
                     except zenoh.ZError:   # its querier gone, or the session closing
                         pass
@@ -831,7 +831,7 @@ class Service:
         # read your writes: a state or health query sent after this reply sees the change
         # (the snapshots are otherwise refreshed when the input queue is quiet)
         self._refresh_snapshots()
-        query.reply(keys.service_queryable(self.config.prefix, name), body)
+        reply_json(query, keys.service_queryable(self.config.prefix, name), body)
         query.drop()   # finalise now: the querier's get() returns at once, not when the object is freed
 
     def _link_counters(self) -> dict[str, int]:

@@ -14,6 +14,21 @@ import zenoh
 from robustloc.bridges import keys
 from robustloc.errors import InputError, shown
 
+#: the encoding of the JSON the service sends (replies, refusals, its estimate, plan and
+#: diagnostics samples), as the vision bridge's bearings and diagnostics carry it
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+def reply_json(query: zenoh.Query, key: str, body: bytes) -> None:
+    """An ordinary reply to ``query`` under ``key``: ``body``, JSON."""
+    query.reply(key, body, encoding=JSON)
+
+
+def refuse(query: zenoh.Query, why: str) -> None:
+    """A Zenoh error reply to ``query``: ``{"ok": false, "error": why}``."""
+    query.reply_err(json.dumps({"ok": False, "error": why}).encode(), encoding=JSON)
+
+
 #: the selector parameters each queryable (by the last part of its key) reads; any other
 #: (Zenoh's own, ``_``-prefixed, aside) is refused, not ignored
 SELECTOR_PARAMETERS = {"plan": frozenset({"vehicle"})}
@@ -59,7 +74,7 @@ class Queryables:
         takes = f"it reads only {', '.join(sorted(reads))}" if reads else "it reads none"
         why = str(InputError(f"{key}: selector parameter{'s' if len(unread) > 1 else ''} {', '.join(unread)} "
                              f"not read ({takes}); a write goes in the payload: nothing done"))
-        query.reply_err(json.dumps({"ok": False, "error": why}).encode())
+        refuse(query, why)
         self.count(("refused", "get", why))
         return True
 
@@ -80,7 +95,7 @@ class Queryables:
             why = str(InputError(f"a get with a payload is a write and needs one queryable's exact key "
                                  f"(such as {keys.service_queryable(self.prefix, 'mission')}), "
                                  f"not {shown(str(asked))}: nothing done"))
-            query.reply_err(json.dumps({"ok": False, "error": why}).encode())
+            refuse(query, why)
             self.count(("refused", "get", why))
         query.drop()
         return True

@@ -21,6 +21,7 @@ import zenoh
 from robustloc.bridges import keys
 from robustloc.errors import InputError
 from robustloc.service.api import read_only_refusal
+from robustloc.service.queryables import refuse, reply_json
 
 
 class Snapshots:
@@ -83,7 +84,7 @@ class LatestSamples:
         payload (a write) is an error reply, counted ``rejected.<topic>``."""
         if query.payload is not None and len(query.payload):
             why = read_only_refusal(topic)
-            query.reply_err(json.dumps({"ok": False, "error": why}).encode())
+            refuse(query, why)
             self.count(("refused", topic, why))
             return
         latest = self.of(topic)
@@ -92,12 +93,12 @@ class LatestSamples:
             try:
                 want = self.selected_vehicle(query.parameters)
             except InputError as exc:
-                query.reply_err(json.dumps({"ok": False, "error": str(exc)}).encode())
+                refuse(query, str(exc))
                 self.count(("refused", "get", str(exc)))
                 return
         for slot, payload in latest.items():
             if want is None or want == slot:
-                query.reply(key, payload)
+                reply_json(query, key, payload)
 
     def selected_vehicle(self, parameters: zenoh.Parameters) -> int | None:
         """The vehicle a plan selector's ``vehicle=N`` names (None: all); InputError if it

@@ -491,3 +491,39 @@ def test_a_budget_raised_over_zenoh_drives_a_done_vehicle_on_and_a_restart_finds
     assert refused["ok"] is False and "the mission is completed" in refused["error"], refused
     assert {k: restored[k] for k in ("state", "reason", "steps", "max_steps")} == \
         {k: ended[k] for k in ("state", "reason", "steps", "max_steps")}, restored
+
+
+def test_every_json_the_service_sends_says_it_is_json(tmp_path):
+    """Replies, refusals (the worker's, the door's, a plan selector's, a wildcard write's)
+    and the estimate, plan and diagnostics samples carry Zenoh's ``application/json``
+    encoding, as the vision bridge's bearings and diagnostics do: a generic Zenoh client (a
+    dashboard, the REST plugin) that reads a payload by its encoding reads them as JSON."""
+    m = Mission(tmp_path, steps=2)
+    client = m.pair.b
+    samples: dict[str, set[str]] = {}
+    subs = [client.declare_subscriber(k, lambda s: samples.setdefault(str(s.key_expr), set()).add(str(s.encoding)))
+            for k in (keys.estimate("robustloc"), keys.plan("robustloc"), keys.diagnostics("robustloc"))]
+    try:
+        with Service(m.config, session=m.pair.a) as svc:
+            wait_service_reachable(client, names=keys.SERVICE_QUERYABLES)
+            m.start_sims()
+            assert svc.wait(timeout=60), "mission did not complete"
+            mission = keys.service_queryable("robustloc", "mission")
+            gets = [("robustloc/**", None), (mission, b"{}"), (mission + "?x=1", None),
+                    ("robustloc/service/*", b'{"command": "stop"}'), (keys.plan("robustloc") + "?vehicle=9", None),
+                    (keys.estimate("robustloc"), b"{}")]
+            got = [(selector, r.ok is not None, str((r.ok or r.err).encoding))
+                   for selector, payload in gets for r in client.get(selector, payload=payload, timeout=10.0)]
+            assert wait_until(lambda: len(samples) == 3, 10), samples
+        m.stop_sims()
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        m.close()
+    # robustloc/** answered by each queryable (diagnostics' once a refusal is published); a
+    # refusal of the worker's an ordinary reply; those at the door, error replies
+    assert {s for s, ok, _e in got if ok} == {"robustloc/**", mission}, got
+    assert sum(s == "robustloc/**" for s, _ok, _e in got) >= 6 and len({s for s, _ok, _e in got}) == len(gets), got
+    assert {e for _s, _ok, e in got} == {"application/json"}, got
+    assert samples == {k: {"application/json"} for k in (keys.estimate("robustloc"), keys.plan("robustloc"),
+                                                         keys.diagnostics("robustloc"))}, samples
