@@ -123,7 +123,8 @@ def unique_names(pairs: list[tuple[str, object]]) -> dict[str, object]:
     """A JSON object's ``object_pairs_hook`` (``json.JSONDecoder(object_pairs_hook=...)``):
     the object as a dict, InputError when a name repeats (``{"azimuth": 0.3, "azimuth":
     2.0}``): which of two values is meant is the sender's to say, not the last one's to win.
-    The requests on the queryables and every wire message are decoded with it."""
+    The requests on the queryables and the messages of robustloc.bridges.messages are decoded
+    with it."""
     obj = dict(pairs)
     if len(obj) != len(pairs):
         seen: set[str] = set()

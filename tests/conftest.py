@@ -60,10 +60,10 @@ class RecordedQuery:
     def __init__(self, replies: list, i: int) -> None:
         self.replies, self.i = replies, i
 
-    def reply(self, _key, payload) -> None:
+    def reply(self, _key, payload, encoding=None) -> None:   # (zenoh's encoding: the service's JSON)
         self.replies.append((self.i, json.loads(payload)))
 
-    def reply_err(self, payload) -> None:
+    def reply_err(self, payload, encoding=None) -> None:
         self.replies.append((self.i, json.loads(payload)))
 
     def drop(self) -> None:

@@ -256,7 +256,7 @@ def test_service_worker_stops_on_a_journal_failure(tmp_path):
 class _NoReply:
     key_expr = "robustloc/service/mission"
 
-    def reply(self, key, payload) -> None:
+    def reply(self, key, payload, encoding=None) -> None:
         raise AssertionError("a request whose journal row failed must not be answered as done")
 
     def drop(self) -> None:
