@@ -401,15 +401,36 @@ def uncertainty_matrix(source, positions, azimuths, motion: MotionNoise, bearing
 
 
 def uncertainty_covariance(source, positions, azimuths, motion: MotionNoise, bearing_std: float,
-                           model_sigma: float = 0.0, step_covs=None) -> np.ndarray:
+                           model_sigma: float = 0.0, step_covs=None, vehicles=None) -> np.ndarray:
     """U U^T in closed form, O(K): ``Cov = A^-1 B A^-1`` (2, 2), m^2.
 
     A = J_x^T J_x; B = J_x^T W J_x with W = J_u Sigma_u J_u^T + sigma_m^2 diag(rho^2) + sigma_f^2 I,
     W_jk = j_j^T S_min(j,k) j_k (S_k = sum_{i<=k} Q_i). B is accumulated without forming W:
     B = sum_k [ (T_{k-1} j_k) j_k^T + j_k (T_{k-1} j_k)^T + W_kk j_k j_k^T ] with
     T_k = sum_{i<=k} j_i j_i^T S_i -- the same recursion the planner uses for one new row.
+
+    ``vehicles`` (K,): the vehicle of each bearing, for a fleet. Each vehicle's positions are
+    its own random walk from its own start, independent of the others', so W is block
+    diagonal by vehicle and B is the sum of each vehicle's B over its own bearings (in
+    order); the steps are then read per vehicle (not with ``step_covs``). None: one vehicle.
     """
     u, m = _bearing_set(positions, azimuths)
+    if vehicles is not None:
+        ids = np.asarray(vehicles)
+        if ids.shape != m.shape:
+            raise InputError(f"vehicles ({ids.shape[0] if ids.ndim else 0}) and azimuths ({m.shape[0]}) "
+                             "differ in length")
+        if step_covs is not None:
+            raise InputError("step_covs and vehicles exclude each other: the steps are read per vehicle")
+        chains = [ids == v for v in np.unique(ids)]
+        if len(chains) > 1:
+            normal, b = np.zeros((2, 2)), np.zeros((2, 2))
+            for own in chains:
+                parts = uncertainty_parts(source, u[own], m[own], step_covariances(u[own], motion),
+                                          bearing_std, model_sigma)
+                normal, b = normal + parts.normal, b + parts.b
+            a_inv = np.linalg.inv(normal)
+            return a_inv @ b @ a_inv
     q = step_covariances(u, motion) if step_covs is None else np.asarray(step_covs, dtype=float)
     parts = uncertainty_parts(source, u, m, q, bearing_std, model_sigma)
     a_inv = np.linalg.inv(parts.normal)

@@ -185,8 +185,9 @@ class PseudoLinearEstimator(EstimatorBase):
             reason = self._range_resolved(x)
         if x is not None and cov is None:
             u, m = self.bearing_arrays()
-            sig = float(np.sqrt(np.mean(self.bearings.array[:, 4] ** 2)))
-            cov = uncertainty_covariance(x, u, m, self.config.motion, sig)
+            rows = self.bearings.array
+            sig = float(np.sqrt(np.mean(rows[:, 4] ** 2)))
+            cov = uncertainty_covariance(x, u, m, self.config.motion, sig, vehicles=self.bearing_vehicles(rows))
         if reason == "" and cov is not None:
             scale = self._read_variance(x)   # 1 unless covariance_scale = "residual"
             if scale != 1.0:

@@ -531,6 +531,13 @@ class EstimatorBase:
         self._obs_cache = (key, result, one)
         return result
 
+    def bearing_vehicles(self, rows=None) -> np.ndarray | None:
+        """The vehicle of every bearing (K,), in the order of :meth:`bearing_arrays`, for a
+        fleet's U U^T (each vehicle its own random walk); None with one vehicle."""
+        if len(self.tracks) < 2:
+            return None
+        return (self.bearings.array if rows is None else rows)[:, 0].astype(np.int64)
+
     def _poses_at(self, start: int, stop: int) -> np.ndarray:
         """Latest pose estimates (stop - start, 3) of bearings start..stop-1 (vectorised)."""
         rows = self.bearings.rows[start:stop]
@@ -570,8 +577,9 @@ class EstimatorBase:
         ahead = np.sum((x - u) * np.stack([np.cos(m), np.sin(m)], axis=1), axis=1) > 0
         if ahead.mean() < 0.5:
             return x, None, "estimate lies behind the bearings"
-        sigmas = self.bearings.array[:, 4]
-        cov = uncertainty_covariance(x, u, m, self.config.motion, float(np.sqrt(np.mean(sigmas**2))))
+        rows = self.bearings.array
+        cov = uncertainty_covariance(x, u, m, self.config.motion, float(np.sqrt(np.mean(rows[:, 4]**2))),
+                                     vehicles=self.bearing_vehicles(rows))
         rng = float(np.linalg.norm(x - u[-1]))
         rel = math.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0)) / max(rng, 1e-12)
         if not math.isfinite(rel) or rel > self.config.entry_rel_range_std:

@@ -321,3 +321,49 @@ def test_compiled_uncertainty_parts_are_the_numpy_path_bit_for_bit(monkeypatch):
     with pytest.raises(ValueError):
         kernel.uncertainty(np.zeros((3, 2)), np.zeros((2, 2, 2)), np.zeros(2), np.zeros((3, 2)), 0.1, 0.0,
                            np.empty(12))
+
+
+def test_u_ut_of_a_fleet_takes_each_vehicles_random_walk_apart_monte_carlo():
+    """Two robots on either side of the source, their bearings interleaved round by round as
+    a fleet's arrive: each one's dead reckoning is its own random walk from its own exact
+    start. U U^T with ``vehicles`` matches the sample covariance of the pseudo-linear estimate
+    (N = 4000 draws, 10 % Frobenius, as the one-robot test); read as one chain through the
+    interleaved positions (each jump between the robots a "step" of about 2 m) it is off by
+    more than 50 %, and it does not depend on the order the two robots' bearings come in."""
+    rng = np.random.default_rng(2026)
+    src, r, k, n = np.array([0.0, 1.0]), 0.01, 40, 4000
+    noise = MotionNoise(0.03 * math.sqrt(3), math.radians(3.0) * math.sqrt(3))  # stds 3 %, 3 deg
+    bearing_bound = math.radians(0.3) * math.sqrt(3)
+    starts = (np.array([0.0, 0.0]), np.array([0.0, 2.0]))
+    heads = (np.radians(np.linspace(0.0, 40.0, k - 1)), np.radians(np.linspace(180.0, 220.0, k - 1)))
+    believed = [np.vstack([s, s + np.cumsum(r * np.stack([np.cos(h), np.sin(h)], 1), axis=0)])
+                for s, h in zip(starts, heads)]
+    rounds = np.stack(believed, axis=1).reshape(2 * k, 2)          # v1, v2, v1, v2, ...
+    vehicles = np.tile([1, 2], k)
+    m_nominal = azimuth(src, rounds)
+    sigma = bearing_bound / math.sqrt(3)
+    cov_pred = uncertainty_covariance(src, rounds, m_nominal, noise, sigma, vehicles=vehicles)
+
+    true = []
+    for s, h in zip(starts, heads):
+        r_true = r * (1 + rng.uniform(-noise.step_rel_bound, noise.step_rel_bound, size=(n, k - 1)))
+        a_true = h + rng.uniform(-noise.heading_bound, noise.heading_bound, size=(n, k - 1))
+        steps = r_true[..., None] * np.stack([np.cos(a_true), np.sin(a_true)], -1)
+        true.append(s + np.concatenate([np.zeros((n, 1, 2)), np.cumsum(steps, axis=1)], axis=1))
+    true_rounds = np.stack(true, axis=2).reshape(n, 2 * k, 2)
+    meas = azimuth(src, true_rounds) + rng.uniform(-bearing_bound, bearing_bound, size=(n, 2 * k))
+    est = np.array([pseudo_linear_estimate(rounds, meas[i]) for i in range(n)])
+    cov_mc = np.cov(est.T)
+
+    rel = np.linalg.norm(cov_mc - cov_pred) / np.linalg.norm(cov_pred)
+    print(f"fleet U U^T vs Monte Carlo: relative Frobenius difference {rel:.3f}")
+    assert rel < 0.10, (cov_mc, cov_pred)
+    one_chain = uncertainty_covariance(src, rounds, m_nominal, noise, sigma)
+    rel_chain = np.linalg.norm(cov_mc - one_chain) / np.linalg.norm(cov_pred)
+    print(f"one chain through both robots: relative difference {rel_chain:.3f}")
+    assert rel_chain > 0.5
+    order = np.argsort(vehicles, kind="stable")                     # every v1 bearing, then v2's
+    np.testing.assert_allclose(uncertainty_covariance(src, rounds[order], m_nominal[order], noise, sigma,
+                                                      vehicles=vehicles[order]), cov_pred, rtol=1e-10, atol=0)
+    with pytest.raises(InputError, match="vehicles"):
+        uncertainty_covariance(src, rounds, m_nominal, noise, sigma, vehicles=vehicles[:-1])

@@ -739,3 +739,42 @@ def test_steps_far_longer_than_the_range_never_raise_out_of_the_estimator(monkey
     assert res.crash == ""
     assert made[0].qr_switches == 1          # the path taken: the marginal's indeterminate system
     assert np.isfinite(res.rows[-1][9])
+
+
+def _two_robot_records(est, order: str, steps: int = 60, seed: int = 5):
+    """Two robots 1 m either side of the source circling it with paper noise, their
+    bearings given round by round (a fleet's order) or robot by robot; one update at the end."""
+    rng = np.random.default_rng(seed)
+    starts = {1: np.array([0.0, 0.0]), 2: np.array([0.0, 2.0])}
+    moves = {}
+    for v, s in starts.items():
+        u, rows = s.copy(), []
+        for k in range(steps + 1):
+            if k:
+                a = azimuth(SOURCE, u) + math.pi / 2
+                r, a_true = MotionNoise().sample(rng, a, 0.01)
+                u = motion_step(u, a_true, r)
+                rows.append((0.01 * np.array([math.cos(a), math.sin(a)]), a, None))
+            rows.append((None, None, wrap_angle(azimuth(SOURCE, u) + rng.uniform(-BOUND, BOUND))))
+        moves[v] = rows
+    for v, s in starts.items():
+        est.add_vehicle(v, (s[0], s[1], 0.0))
+    sequence = ([(v, row) for pair in zip(moves[1], moves[2]) for v, row in zip((1, 2), pair)]
+                if order == "rounds" else [(v, row) for v in (1, 2) for row in moves[v]])
+    for v, (d, a, z) in sequence:
+        if d is not None:
+            est.add_odometry(v, d, a)
+        else:
+            est.add_bearing(v, z)
+    return est.update()
+
+
+def test_the_implicit_covariance_of_a_fleet_does_not_depend_on_the_order_its_bearings_came():
+    """A fleet's bearings interleave in the log. Read as one random walk through them, each
+    jump between the robots (2 m apart) counted as a step with the step's error, U U^T gave
+    these records in round order a largest std twice the robot-by-robot one (0.093 against
+    0.045 m). Each robot's walk is its own, so the order the bearings came in changes nothing."""
+    snaps = {o: _two_robot_records(E.PseudoLinearEstimator(E.EstimatorConfig()), o) for o in ("rounds", "robots")}
+    assert all(s.observable and s.cov_known for s in snaps.values())
+    np.testing.assert_allclose(snaps["rounds"].source, snaps["robots"].source, rtol=1e-12)
+    np.testing.assert_allclose(snaps["rounds"].source_cov, snaps["robots"].source_cov, rtol=1e-9)
