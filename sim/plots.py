@@ -152,7 +152,6 @@ def trajectories_figure(config, data, summary, command=None):
     xlim, ylim = map_limits(east, north, [(src_e, src_n)] + list(zip(st_e, st_n)))
     col = colours(strategies)
     alpha = max(0.03, min(0.3, 6.0 / config.runs))
-    legend_ax = axes.flat[0]
     for ax, s in zip(axes.flat, strategies):
         d = data[s]
         c, _ls = col[s]
@@ -161,13 +160,10 @@ def trajectories_figure(config, data, summary, command=None):
         for v in range(scn.n_vehicles):
             pe = np.column_stack([np.full(config.runs, st_e[v]), d["robot_y"][:, :, v]])
             pn = np.column_stack([np.full(config.runs, st_n[v]), d["robot_x"][:, :, v]])
-            if ax is legend_ax:     # loc="best" keeps the legend off Line2D data, not off a collection
-                for i in range(config.runs):
-                    ax.plot(pe[i], pn[i], color=c, lw=0.6, alpha=alpha)
-            else:                   # one collection a panel, drawn as the lines would be
-                ax.add_collection(LineCollection(np.stack([pe, pn], axis=-1), colors=[c], linewidths=0.6,
-                                                 alpha=alpha, capstyle="projecting", joinstyle="round"),
-                                  autolim=False)
+            # one collection a panel, drawn as the lines would be
+            ax.add_collection(LineCollection(np.stack([pe, pn], axis=-1), colors=[c], linewidths=0.6,
+                                             alpha=alpha, capstyle="projecting", joinstyle="round"),
+                              autolim=False)
             ax.plot(pe[rep], pn[rep], color="black", lw=1.6, label="median-error run" if v == 0 else None)
         ax.plot(src_e, src_n, marker="*", ms=13, color="crimson", ls="none", label="source x*", zorder=5)
         ax.plot(st_e, st_n, marker="o", ms=6, color="black", mfc="white", ls="none",
@@ -186,9 +182,14 @@ def trajectories_figure(config, data, summary, command=None):
         map_axes(ax, ylabel=False)
     for ax in axes[:, 0]:
         map_axes(ax, xlabel=False)
-    legend_ax.legend(fontsize=7, loc="best")
-    fig.suptitle(f"Robot paths, map view (paper Fig. 1a) — {_title(config)}", fontsize=11)
-    fig.tight_layout(rect=(0, 0.035, 1, 0.975))
+    # above the panels, not in one: in a panel, loc="best" covers the least data, which can
+    # be the source marker itself (two robots either side of it leave it the emptiest spot)
+    inch = 1.0 / (3.5 * nrows + 0.8)                # of the figure's height
+    fig.suptitle(f"Robot paths, map view (paper Fig. 1a) — {_title(config)}", fontsize=11,
+                 y=1.0 - 0.08 * inch, va="top")
+    fig.legend(*axes.flat[0].get_legend_handles_labels(), fontsize=7.5, loc="upper center", ncol=3,
+               frameon=False, bbox_to_anchor=(0.5, 1.0 - 0.3 * inch))
+    fig.tight_layout(rect=(0, 0.035, 1, 1.0 - 0.6 * inch))
     stamp(fig, command)
     return fig
 

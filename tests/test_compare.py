@@ -332,9 +332,10 @@ def test_every_run_is_drawn_in_every_panel_and_a_collection_renders_as_its_lines
     fig = trajectories_figure(config, data, summarise(config, results, 0.0))
     panels = [ax for ax in fig.axes if ax.get_visible()]
     try:
-        # the legend's panel: one line a run (loc="best" keeps the legend off them), and the median run
-        assert len([ln for ln in panels[0].get_lines() if ln.get_linewidth() == 0.6]) == 3
-        for ax, s in zip(panels[1:], config.strategies[1:]):
+        # the legend is the figure's, above the panels: in a panel it can cover the source
+        assert [ax.get_legend() for ax in panels] == [None] * 3 and len(fig.legends) == 1
+        assert [t.get_text() for t in fig.legends[0].get_texts()] == ["median-error run", "source x*", "start u₁"]
+        for ax, s in zip(panels, config.strategies):
             (runs,) = [c for c in ax.collections if isinstance(c, LineCollection)]
             drawn = runs.get_segments()
             assert len(drawn) == 3
