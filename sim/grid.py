@@ -178,6 +178,7 @@ def _cell(summary: dict, name: str, baseline: str | None) -> dict:
     e = summary["strategies"][name]
     p = e.get("paired", {}).get(last)
     cell = {"median_error": e["median_error"][last], "divergent_runs": e["divergent_runs"], "nees": e["nees"],
+            "planned_runs": e.get("planned_runs"),
             "ratio": None, "ratio_ci": [None, None], "verdict": "baseline" if name == baseline else "unpaired",
             "win_rate": None, "wilcoxon_p_holm": None}
     if p is not None:
@@ -228,7 +229,8 @@ def grid_claims(table: dict, baseline: str | None, runs: int) -> dict:
             entry.update(oracle=min(oracles, key=lambda s: s != "oracle-d"), oracle_ratio=oracle["ratio"],
                          oracle_30_percent=oracle_30, best_30_where_oracle_30=None)
             if oracle_30:
-                claim = thirty_percent_claim({s: (_paired(c), c["divergent_runs"]) for s, c in aware.items()},
+                claim = thirty_percent_claim({s: (_paired(c), c["divergent_runs"], c.get("planned_runs"))
+                                              for s, c in aware.items()},
                                              ALPHA, runs, why)
                 entry.update(thirty_percent=claim, best_30_where_oracle_30=claim["holds"])
         out[scn] = entry

@@ -10,7 +10,8 @@ headings in rad):
   bound it, a 95th percentile's upper end below 72 runs; a mean's, the final distance's and
   NEES's the studentized bootstrap, :func:`robustloc.sim.stats.mean_ci`), ``divergent_runs`` (final error > 0.5 x
   the larger of the initial range and the step, i.e. 0.5 m in paper-2016, or no estimate:
-  :func:`divergence_threshold`), mean final distance to the
+  :func:`divergence_threshold`), ``planned_runs`` (runs with at least one heading the rule's
+  criterion chose, mode "plan"; 0: a fallback chose every heading), mean final distance to the
   source (a fleet's: each run's mean over its vehicles; its initial range is their mean), ``crlb_ratio`` = RMSE / sqrt(mean tr CRLB) at the last step with the
   known-position CRLB (runs.csv's ``crlb``) over the runs whose source is observable at the
   last step only (``observable_runs``; ``crlb_runs`` / ``graph_bound_runs``: those with the
@@ -202,6 +203,8 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
     crashes = {s: [] for s in config.strategies}
     gate_restarts = {s: [] for s in config.strategies}
     planner_errors = {s: 0 for s in config.strategies}
+    planned_runs = {s: 0 for s in config.strategies}      # runs with a heading its criterion chose
+    mode_col = COLUMNS.index("mode")
     graph_bounds = {s: np.full(config.runs, np.nan) for s in config.strategies}
     model_bounds = {s: np.full(config.runs, np.nan) for s in config.strategies}
     residuals = {s: np.full(config.runs, np.nan) for s in config.strategies}
@@ -214,6 +217,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         cpu[res.spec.strategy].append(res.cpu_seconds)
         failures[res.spec.strategy] += res.failures
         planner_errors[res.spec.strategy] += res.planner_errors
+        planned_runs[res.spec.strategy] += any(row[mode_col] == "plan" for row in res.rows)
         gate_restarts[res.spec.strategy].append(res.gate_restarts)
         if res.crash:
             crashes[res.spec.strategy].append(f"run {res.spec.run}, {res.crash}")
@@ -276,6 +280,7 @@ def summarise(config, results: list[RunResult], wall_seconds: float) -> dict:
         entry["estimator_exceptions"] = len(crashes[s])
         entry["estimator_exception_examples"] = crashes[s][:3]
         entry["planner_errors"] = planner_errors[s]
+        entry["planned_runs"] = planned_runs[s]
         entry["gate_restarts"] = sum(gate_restarts[s])
         entry["gate_restart_runs"] = sum(1 for n in gate_restarts[s] if n)
         entry["runtime_per_run_s"] = _num(np.mean(seconds[s]))
@@ -454,7 +459,12 @@ CLAIM_TESTS = {
 THIRTY_PERCENT = 0.70
 
 
-def _thirty_percent_rule(p: dict, divergent: int, alpha: float, runs: int, can_pass: bool = True) -> dict:
+#: a rule's part of the "30 % lower" claim when no run of it ever planned on its criterion
+NEVER_PLANNED = "it never planned on its criterion: a fallback chose every heading of every run"
+
+
+def _thirty_percent_rule(p: dict, divergent: int, alpha: float, runs: int, can_pass: bool = True,
+                         planned_runs: int | None = None) -> dict:
     """One uncertainty-aware rule's part of the "30 % lower" claim, from its paired statistics
     against identification-d at the last checkpoint (``p``) and its divergent runs: ``result``
     "passes" (verdict lower, i.e. Holm-adjusted Wilcoxon p < ``alpha`` with the CI below 1,
@@ -467,11 +477,15 @@ def _thirty_percent_rule(p: dict, divergent: int, alpha: float, runs: int, can_p
     fewer no interval of a median has 95 % coverage, the range of n runs covering it with
     probability 1 - 2^(1-n)); passing needs the Holm-adjusted test (``can_pass`` False: too
     few runs for it), and a rule that cannot pass and is not refuted is "not testable" (its
-    numbers only)."""
+    numbers only). A rule none of whose runs ever planned on its criterion (``planned_runs``
+    0: every heading a fallback's, as where the source never enters) says nothing about its
+    criterion, divergent runs or not: "not testable" with :data:`NEVER_PLANNED`."""
     lo, hi = p["median_ratio_ci"]
     known = lo is not None and hi is not None
     x = {"median_ratio": p["median_ratio"], "median_ratio_ci": p["median_ratio_ci"],
          "wilcoxon_p_holm": p["wilcoxon_p_holm"], "divergent_runs": divergent}
+    if planned_runs == 0:
+        return x | {"result": "not testable", "why": NEVER_PLANNED}
     if divergent:
         return x | {"result": "refuted", "why": f"{divergent} divergent run(s)"}
     if known and lo > THIRTY_PERCENT and runs >= min_runs_for_significance(alpha):
@@ -574,8 +588,9 @@ def claims(summary: dict) -> dict:
         out["best_30_percent_lower"] = _untestable(error_why, best=None, test=CLAIM_TESTS["30"])
     aware = [(s, p) for s, p in aware if p is not None and p["median_ratio"] is not None]
     if aware:
-        out["best_30_percent_lower"] = thirty_percent_claim({s: (p, per[s]["divergent_runs"]) for s, p in aware},
-                                                            summary["alpha"], summary["runs"], error_why)
+        out["best_30_percent_lower"] = thirty_percent_claim(
+            {s: (p, per[s]["divergent_runs"], per[s].get("planned_runs")) for s, p in aware},
+            summary["alpha"], summary["runs"], error_why)
     return out
 
 
@@ -587,8 +602,8 @@ def thirty_percent_claim(aware: dict, alpha: float, runs: int, untestable: str |
     significant"; ``untestable`` (why ``runs`` runs cannot make a rule pass, or None): then
     "not testable" unless every rule is refuted. The one rule of the comparison's claim
     (:func:`claims`) and the grid's (``sim.grid.grid_claims``)."""
-    rules = {s: _thirty_percent_rule(p, divergent, alpha, runs, untestable is None)
-             for s, (p, divergent) in aware.items()}
+    rules = {s: _thirty_percent_rule(p, divergent, alpha, runs, untestable is None, *planned)
+             for s, (p, divergent, *planned) in aware.items()}
     passing = sorted((s for s in rules if rules[s]["result"] == "passes"), key=lambda s: rules[s]["median_ratio"])
     open_ = [s for s in rules if rules[s]["result"] in ("undecided", "not testable")]
     # the rule whose numbers the claim's line shows: the passing one with the smallest ratio, else
@@ -602,6 +617,9 @@ def thirty_percent_claim(aware: dict, alpha: float, runs: int, untestable: str |
                "passing": passing, "rules": rules, "test": CLAIM_TESTS["30"]}
     def reasons(names):
         return "; ".join(f"{s}: {rules[s]['why']}" for s in names)
+    if all(r.get("why") == NEVER_PLANNED for r in rules.values()):
+        return _untestable("no uncertainty-aware rule planned on its criterion in any run: a fallback chose "
+                           "every heading", **numbers)
     refuted = [s for s in rules if rules[s]["result"] == "refuted"]
     refuted_by = None if open_ or passing else f"every uncertainty-aware rule is refuted: {reasons(rules)}"
     if untestable is not None and refuted_by is None:
@@ -992,8 +1010,11 @@ def thirty_percent_line(x: dict, last: str) -> str:
     for s, r in x["rules"].items():
         numbers = (f"{s} {_ci(r['median_ratio'], r['median_ratio_ci'], 3)}, p (Holm) {_p(r['wilcoxon_p_holm'])}, "
                    f"{r['divergent_runs']} divergent")
-        if r["result"] == "not testable":   # too few runs: the claim's reason below, no rule's part
-            parts.append(numbers)
+        if r["result"] == "not testable" and r.get("why") != NEVER_PLANNED:
+            parts.append(numbers)           # too few runs: the claim's reason below, no rule's part
+            continue
+        if r["result"] == "not testable":
+            parts.append(f"{numbers}: not testable ({r['why']})")
             continue
         part = {"passes": "**passes**", "refuted": "refuted"}.get(r["result"], "undecided")
         parts.append(f"{numbers}: {part}" + (f" ({r['why']})" if r.get("why") else ""))

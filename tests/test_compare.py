@@ -451,12 +451,13 @@ def test_compare_console_line_names_the_claim_it_judges(tmp_path, capsys):
     line = capsys.readouterr().out.splitlines()[-1]
     claim = json.loads((out / "summary.json").read_text())["claims"]["best_30_percent_lower"]
     assert line.startswith("best uncertainty-aware rule: posterior-d")
-    # eight steps of 1 cm from 1 m: posterior-d diverges in both runs, which refutes it even on two
-    # runs; the line gives the verdict with its reason
-    assert claim["result"] == "does not hold" and claim["holds"] is False
-    assert claim["why"] == "every uncertainty-aware rule is refuted: posterior-d: 2 divergent run(s)"
+    # eight steps of 1 cm from 1 m: posterior-d diverges in both runs, but the source never enters and
+    # a fallback chooses every heading, which says nothing of its criterion; the line gives the
+    # verdict with its reason
+    assert claim["result"] == "not testable" and claim["holds"] is None
+    assert claim["why"] == "no uncertainty-aware rule planned on its criterion in any run: a fallback chose every heading"
     assert line.endswith(f"; any rule at least 30 % lower (CI upper end <= 0.70, p (Holm) < 0.05, no divergent run): "
-                         f"does not hold ({claim['why']})")
+                         f"not testable ({claim['why']})")
 
 
 def test_seeds_take_ranges():

@@ -233,14 +233,28 @@ def test_thirty_percent_claim_with_too_few_runs_to_pass_still_refutes_what_the_r
     x = _thirty_percent_of(rules, runs=6, divergent={"posterior-d": 1})["best_30_percent_lower"]
     assert x["result"] == "does not hold" and x["holds"] is False
     assert {v["result"] for v in x["rules"].values()} == {"refuted"} and "wholly above 0.70" in x["why"]
-    # every rule divergent in every run of a real three-run comparison: refuted, whatever the runs
+    # every rule divergent in every run of a real three-run comparison, but no rule ever planned on
+    # its criterion (3 steps: the source never enters, a fallback chose every heading): the
+    # divergent runs are the fallback's, so they refute no criterion, and the claim is not testable
     res = compare("paper-2016", runs=3, steps=3, strategies="identification-d,uncertainty-d,posterior-d", out=tmp_path,
                   figures=False)
     x = res.summary["claims"]["best_30_percent_lower"]
     assert all(v["divergent_runs"] == 3 for v in x["rules"].values())
-    assert x["result"] == "does not hold" and x["holds"] is False and x["why"].startswith("every uncertainty-aware")
+    assert all(res.summary["strategies"][s]["planned_runs"] == 0 for s in x["rules"])
+    assert res.summary["strategies"]["identification-d"]["planned_runs"] >= 1   # its criterion needs no estimate
+    assert x["result"] == "not testable" and x["holds"] is None
+    assert x["why"] == "no uncertainty-aware rule planned on its criterion in any run: a fallback chose every heading"
+    assert {v["result"] for v in x["rules"].values()} == {"not testable"}
     md = next(ln for ln in (tmp_path / "summary.md").read_text().splitlines() if "at least 30 % better" in ln)
-    assert "**does not hold**" in md and md.count("refuted (3 divergent run(s))") == 2
+    assert "**not testable**" in md and md.count("3 divergent: not testable (it never planned on its criterion") == 2
+    # one rule that planned beside one that never did: only the first is judged (refuted by its divergent run)
+    planned = _thirty_percent_of(rules, runs=6, divergent={"posterior-d": 1})["best_30_percent_lower"]["rules"]
+    from robustloc.sim.report import thirty_percent_claim
+    y = thirty_percent_claim({"posterior-d": (planned["posterior-d"] | {"verdict": "not significant"}, 1, 6),
+                              "uncertainty-d": (planned["uncertainty-d"] | {"verdict": "not significant"}, 1, 0)},
+                             0.05, 6, None)
+    assert y["rules"]["posterior-d"]["result"] == "refuted" and y["rules"]["uncertainty-d"]["result"] == "not testable"
+    assert y["result"] == "not significant" and "uncertainty-d: it never planned on its criterion" in y["why"]
     # with rules that do not diverge (40 steps), the same three runs decide nothing
     compare("paper-2016", runs=3, steps=40, strategies="identification-d,uncertainty-d,posterior-d", out=tmp_path,
             figures=False)
