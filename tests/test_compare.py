@@ -332,9 +332,10 @@ def test_every_run_is_drawn_in_every_panel_and_a_collection_renders_as_its_lines
     fig = trajectories_figure(config, data, summarise(config, results, 0.0))
     panels = [ax for ax in fig.axes if ax.get_visible()]
     try:
-        # the legend's panel: one line a run (loc="best" keeps the legend off them), and the median run
-        assert len([ln for ln in panels[0].get_lines() if ln.get_linewidth() == 0.6]) == 3
-        for ax, s in zip(panels[1:], config.strategies[1:]):
+        # the legend is the figure's, above the panels: in a panel it can cover the source
+        assert [ax.get_legend() for ax in panels] == [None] * 3 and len(fig.legends) == 1
+        assert [t.get_text() for t in fig.legends[0].get_texts()] == ["median-error run", "source x*", "start u₁"]
+        for ax, s in zip(panels, config.strategies):
             (runs,) = [c for c in ax.collections if isinstance(c, LineCollection)]
             drawn = runs.get_segments()
             assert len(drawn) == 3
@@ -450,12 +451,13 @@ def test_compare_console_line_names_the_claim_it_judges(tmp_path, capsys):
     line = capsys.readouterr().out.splitlines()[-1]
     claim = json.loads((out / "summary.json").read_text())["claims"]["best_30_percent_lower"]
     assert line.startswith("best uncertainty-aware rule: posterior-d")
-    # eight steps of 1 cm from 1 m: posterior-d diverges in both runs, which refutes it even on two
-    # runs; the line gives the verdict with its reason
-    assert claim["result"] == "does not hold" and claim["holds"] is False
-    assert claim["why"] == "every uncertainty-aware rule is refuted: posterior-d: 2 divergent run(s)"
+    # eight steps of 1 cm from 1 m: posterior-d diverges in both runs, but the source never enters and
+    # a fallback chooses every heading, which says nothing of its criterion; the line gives the
+    # verdict with its reason
+    assert claim["result"] == "not testable" and claim["holds"] is None
+    assert claim["why"] == "no uncertainty-aware rule planned on its criterion in any run: a fallback chose every heading"
     assert line.endswith(f"; any rule at least 30 % lower (CI upper end <= 0.70, p (Holm) < 0.05, no divergent run): "
-                         f"does not hold ({claim['why']})")
+                         f"not testable ({claim['why']})")
 
 
 def test_seeds_take_ranges():
