@@ -21,9 +21,8 @@ from robustloc.graphs.policy import parse_rule
 from robustloc.service.config import PLAN_CPU_LIMIT, RUNTIME_KEYS, ServiceConfig
 from robustloc.service.failsafe_watch import NOT_RESUMED
 from robustloc.service.intake import MAX_PAYLOAD
-from robustloc.service.vehicles import (
-    BOOT_LIKE_WAIT, MISSED_WINDOW, NOT_READY_COMMANDS, TWO_CLOCKS_WINDOW, Control, Link, Mission, Phase,
-)
+from robustloc.service.reboots import BOOT_LIKE_WAIT, TWO_CLOCKS_WINDOW
+from robustloc.service.vehicles import MISSED_WINDOW, NOT_READY_COMMANDS, Control, Link, Mission, Phase
 
 _INT_MAP = {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"}}
 #: in a start's or resume's reply: it waited for the frames of its vehicles that arrived before it
@@ -219,7 +218,7 @@ class ServiceApi:
             self.reject("config", str(exc))
             raise
         event = ("config", None, {"config": new.runtime_dict(), "reason": "request", "changes": changes})
-        over, done = self._over_budget(new.max_steps) if "max_steps" in budgets else ([], None)
+        over, done = self.step_budget.over(new.max_steps) if "max_steps" in budgets else ([], None)
 
         def apply() -> None:
             self.config = new
@@ -231,7 +230,7 @@ class ServiceApi:
             apply()
             if "max_steps" in budgets:
                 # raised: a vehicle done for want of steps drives again, as a restart would find it
-                self._under_budget_again(self.clock())
+                self.step_budget.under_again(self.clock())
         else:   # the change and the completion it causes in one transaction
             self._set_mission(Mission.COMPLETED, done, also=[event], then=apply)
         self.counters["config.changes"] += 1
@@ -344,10 +343,10 @@ class ServiceApi:
             raise ConfigError(why)
         released = vs.control == Control.OPERATOR
         if released:   # configured again: once ready, it goes on from there (_configure)
-            self.release_operator(vs, now, f"resume request for vehicle {v}")
+            self.handover.release(vs, now, f"resume request for vehicle {v}")
         elif vs.failsafe.wait is not None:   # the operator says whose it is: no wait for its words
             released = True
-            self.end_failsafe_wait(vs, now, f"resume request for vehicle {v}")
+            self.handover.end_failsafe_wait(vs, now, f"resume request for vehicle {v}")
         unheld = self._unhold_on_request(vs, "resume")
         if unheld and not released and vs.link == Link.READY:
             self._resume_vehicle(vs, now)

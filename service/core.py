@@ -405,7 +405,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
             vs.steps += 1
             vs.phase, vs.target, vs.arrival_time = Phase.IDLE, None, None
         for vs in completed:
-            self._check_budgets(vs)
+            self.step_budget.check(vs)
         decisions = [(vs, self._choose(vs)) for vs in self.vehicles.values() if self._can_plan(vs, now)]
         self.timings["compute_ms"] = 1e3 * (time.perf_counter() - t0)
         return snap, refused, decisions
@@ -665,9 +665,9 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         (:meth:`_waited`); the mission's end (``on_complete``) is sent at once."""
         self.input_behind = self.behind_until() == math.inf
         if not self.input_behind:   # its answer would only queue behind the backlog
-            self.ask_origins(now)
-            self.ask_telemetry_rates(now)
-            self.ask_failsafe_params(now)
+            self.asks.origins(now)
+            self.asks.telemetry_rates(now)
+            self.asks.failsafe_params(now)
         if self._suppressed:
             self.publish_suppressed()
         self.say_gate_restarts(now)
@@ -692,7 +692,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                 self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - heard:.1f} s: "
                                        "commanding stopped")
             if vs.boot_like is not None:
-                self._judge_boot_like(vs, now)
+                self.reboot_watch.judge_boot_like(vs, now)
             if vs.link == Link.CONFIGURING:
                 self._configure(vs, now)
             if not vs.registered and vs.first_position is not None and vs.link != Link.REBOOTED and \

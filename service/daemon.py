@@ -777,7 +777,7 @@ class Service:
                 if self.order:
                     self._take_commands(core, now, before=(item[1], item[3]))
                 try:
-                    core.handle_other_station(item[1], item[2], arrived=item[3])
+                    core.handover.other_station(item[1], item[2], arrived=item[3])
                 finally:
                     self.order.taken(item[1])
             elif kind == "query":

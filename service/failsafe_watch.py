@@ -158,7 +158,7 @@ class FailsafeWatch:
         PARAM_REQUEST_READ, those not known yet, ``command_retry`` s apart, at most
         PARAM_READS times (:func:`failsafe_setup` judges them; unknown, the human wins). The
         caller has found the vehicle one the service may ask
-        (:meth:`VehicleControl.ask_failsafe_params`)."""
+        (:meth:`VehicleAsks.failsafe_params`)."""
         core, fs = self._core, vs.failsafe
         if (fs.station is not None and fs.action is not None) or fs.reads >= PARAM_READS \
                 or (fs.read_wall is not None and now - fs.read_wall < core.config.command_retry):
@@ -279,7 +279,7 @@ class FailsafeWatch:
         fs.wait = None
         if said is not False:
             core.counters["vehicle.failsafe_unsaid"] += 1
-        core._operator_takeover(vs, reason + (why_not or NO_FAILSAFE_WORDS))
+        core.handover.take(vs, reason + (why_not or NO_FAILSAFE_WORDS))
         return True
 
     def end_wait(self, vs: VehicleState, reason: str) -> None:

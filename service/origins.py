@@ -64,7 +64,7 @@ class OriginWatch:
         """Request GPS_GLOBAL_ORIGIN (MAV_CMD_REQUEST_MESSAGE 49) of ``vs`` once heard for
         ``command_retry`` s without it, at most ORIGIN_REQUESTS times (the announcement at
         its boot may have gone before the service listened). The caller has found the vehicle
-        one the service may ask (:meth:`VehicleControl.ask_origins`). Its COMMAND_ACK is told
+        one the service may ask (:meth:`VehicleAsks.origins`). Its COMMAND_ACK is told
         from a ground station's by :attr:`OriginRequests.asked` (:meth:`on_request_ack`)."""
         core, r = self._core, vs.origin_asks
         if vs.origin is not None or r.wall is None or r.sent >= ORIGIN_REQUESTS \

@@ -379,7 +379,7 @@ class Recovery:
         log.info("restored from journal %s: %d events, %d bearings, mission %s, in %.1f s", self.journal.path,
                  self.restored_events, len(self.est.bearings), self.mission, progress.elapsed())
         for vs in self.vehicles.values():
-            if vs.control == Control.OPERATOR:   # as live (VehicleControl._operator_takeover): one line for a person
+            if vs.control == Control.OPERATOR:   # as live (Handover.take): one line for a person
                 log.warning("vehicle %d is still its operator's (since before the restart: %s); the service sends "
                             "it nothing until `robustloc client mission resume --vehicle %d`", vs.vehicle,
                             vs.control_reason, vs.vehicle)
@@ -417,7 +417,7 @@ class Recovery:
             vs.left_as, vs.own_change, vs.lost_at_restart, vs.left_heard = None, None, False, False
 
     def _restore_takeover(self, vs: VehicleState, ev: JournalEvent, samples: deque) -> None:
-        """A journaled takeover of ``vs`` (:meth:`VehicleControl._operator_takeover`): its
+        """A journaled takeover of ``vs`` (:meth:`Handover.take`): its
         operator's again, taken at the vehicle clock s the event says (``since``), awaiting the
         step's bearing when it had arrived (``arrived``), and its telemetry samples of then
         (``samples``) added to ``samples``, the journal's, which a late bearing is placed
@@ -497,7 +497,7 @@ class Recovery:
         if self.mission != Mission.RUNNING:
             return
         for vs in completed:
-            self._check_budgets(vs)
+            self.step_budget.check(vs)
         plans = []
         for vs in self.vehicles.values():
             sample = plan_from.get(str(vs.vehicle))

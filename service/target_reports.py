@@ -155,13 +155,13 @@ class DestinationWatch:
         if asked is not None and now - asked <= config.heartbeat_timeout:
             return
         vs.station_heard = (ack.target_system, now)   # a guided waypoint, or a clear: a station at it
-        if config.target_reports and core._watching(vs) and vs.mode == GUIDED and r.own \
+        if config.target_reports and core.handover.watching(vs) and vs.mode == GUIDED and r.own \
                 and r.last is not None and now - r.last <= config.heartbeat_timeout:
             r.ack_unexplained = (ack.target_system, now)
             r.gate = max(r.gate or -math.inf, now + config.heartbeat_timeout)
             core.counters["vehicle.mission_ack_unexplained"] += 1
             return
-        core._taken_by_station(vs, f"system {ack.target_system} gave it a guided waypoint (MISSION_ACK accepted)")
+        core.handover.by_station(vs, f"system {ack.target_system} gave it a guided waypoint (MISSION_ACK accepted)")
 
     def on_reported_target(self, vs: VehicleState, rt: ReportedTarget, now: float, arrived: float) -> None:
         """The destination the vehicle reports in GUIDED: one the service did not send is an
@@ -177,7 +177,7 @@ class DestinationWatch:
         if not core.config.target_reports:
             return
         r.last = arrived
-        if not core._watching(vs) or vs.mode != GUIDED or not r.own:
+        if not core.handover.watching(vs) or vs.mode != GUIDED or not r.own:
             return
         if rt.geodetic:
             if vs.origin is None:
@@ -192,7 +192,7 @@ class DestinationWatch:
         if r.ack_unexplained is not None:   # the first report since a MISSION_ACK no request explains
             station, r.ack_unexplained = r.ack_unexplained[0], None
             if not r.reports_own(x, y):
-                core._taken_by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted): it "
+                core.handover.by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted): it "
                                            f"reports a guided target ({x:.2f}, {y:.2f}) m the service did not send")
                 return
             # its destination is still the service's: the ack was a clear of its plan (or an
@@ -209,7 +209,7 @@ class DestinationWatch:
             core.counters["vehicle.target_report_before_own"] += 1
             return   # the service's first target may not have reached it yet
         ox, oy = r.own[-1]
-        core._taken_by_station(vs, f"it reports a guided target ({x:.2f}, {y:.2f}) m the service did not send "
+        core.handover.by_station(vs, f"it reports a guided target ({x:.2f}, {y:.2f}) m the service did not send "
                                    f"(its own: ({ox:.2f}, {oy:.2f}) m)")
 
     def gate_open(self, vs: VehicleState, now: float) -> bool:
@@ -230,7 +230,7 @@ class DestinationWatch:
             # a MISSION_ACK no request explains, and no report since to tell a guided waypoint
             # from a clear of the plan: the human wins
             station, r.ack_unexplained, vs.resume_pending = r.ack_unexplained[0], None, False
-            core._taken_by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted; no "
+            core.handover.by_station(vs, f"system {station} gave it a guided waypoint (MISSION_ACK accepted; no "
                                        "destination reported since to tell it from a clear of its plan)")
             return False
         if r.gate_expects and (r.last is None or vs.back_wall is None or r.last < vs.back_wall):
@@ -240,7 +240,7 @@ class DestinationWatch:
             # GUIDED): its operator's, as that mode change would have been
             core.counters["vehicle.destination_cleared"] += 1
             vs.resume_pending = False
-            core._taken_by_station(vs, "it reports no destination since its link came back, having reported one "
+            core.handover.by_station(vs, "it reports no destination since its link came back, having reported one "
                                        "before: its GUIDED was entered again (a mode change) while its link was lost")
             return False
         core.counters["vehicle.no_target_report"] += 1   # none came (its SRn_EXT_STAT 0, or no origin)

@@ -107,7 +107,7 @@ class TelemetryRates:
         it sends it slower than that (RATE_SLACK): a rate a ground station on the link asked
         for is never lowered, and one a station set back later is not fought over. The
         caller has found the vehicle one the service may ask
-        (:meth:`VehicleControl.ask_telemetry_rates`).
+        (:meth:`VehicleAsks.telemetry_rates`).
 
         One request is in flight at a time: a COMMAND_ACK says which command it answers but
         not which message, so an answer is the in-flight request's (:meth:`on_ack`), and the

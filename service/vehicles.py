@@ -60,7 +60,6 @@ controls gets the ``on_complete`` action (hold, disarm, rtl or none).
 
 from __future__ import annotations
 
-import enum
 import logging
 import math
 from collections import deque
@@ -92,10 +91,14 @@ from robustloc.bridges.autopilot import (
 )
 from robustloc.graphs.archive import HOT_ROWS, Rows
 from robustloc.scenario_files import float32_problem
-from robustloc.service.failsafe_watch import (
-    CHANGED_BEFORE_WORDS, NOT_RESUMED, FailsafeFacts, FailsafeWatch)
+from robustloc.service.asks import VehicleAsks
+from robustloc.service.budgets import StepBudget
+from robustloc.service.failsafe_watch import FailsafeFacts, FailsafeWatch
+from robustloc.service.handover import Handover
 from robustloc.service.origins import OriginRequests, OriginWatch
+from robustloc.service.reboots import BOOT_SILENCE, TWO_CLOCKS_TIMES, RebootWatch, clock_restarted
 from robustloc.service.sources import SourceFilter
+from robustloc.service.states import Control, Link, Mission, Phase
 from robustloc.service.target_reports import DestinationWatch, TargetReports
 from robustloc.service.telemetry_rates import RateRequests, TelemetryRates, median_gap
 
@@ -105,28 +108,9 @@ M = mavlink2
 DUPLICATE_MEMORY = 8_192  # accepted-bearing keys kept per vehicle for the duplicate check
 MAX_COORDINATE = 1e7    # m: |x|, |y| of LOCAL_POSITION_NED beyond this are implausible (Earth ~6.4e6 m)
 MAX_TELEMETRY_JUMP = 3600.0  # s a telemetry sample may lead the previous one (while the link is up)
-REBOOT_CONFIRM = 2.0    # s wall of telemetry only behind the newest sample before it counts as a reboot
-REBOOT_SAMPLES = 3      # ... and at least this many samples (a re-delivered burst is neither)
-#: s a live sample in order, after a boot-like heartbeat or samples behind the newest, may lag
-#: the vehicle's clock carried on from the newest sample by the arrivals between them before its
-#: clock restarted (a reboot after an uptime shorter than its boot plus REBOOT_CONFIRM: its new
-#: clock overtakes the newest sample before the reboot is confirmed); a vehicle up less than
-#: this before its reboot cannot be told from a live stream's delay (then the human wins)
-REBOOT_LAG = 1.0
 #: s an ATTITUDE's time may lag the newest position before it counts as a sample behind it (the
 #: two messages are sent apart; a reboot restarts the clock from 0)
 ATTITUDE_CLOCK_BACK = 1.0
-#: s wall a change that looks like a boot (disarmed, out of GUIDED) waits for a telemetry sample
-#: to tell a reboot from a ground station's (or two of the vehicle's telemetry periods if longer)
-BOOT_LIKE_WAIT = 1.0
-#: s without a heartbeat before one that can be an autopilot's first after its boot (it sends
-#: nothing while it boots; heartbeats come at 1 Hz)
-BOOT_SILENCE = 1.5
-#: telemetry that falls behind its newest sample and then goes on in order this many times within
-#: TWO_CLOCKS_WINDOW s of wall time comes from two clocks on one vehicle key: two autopilots with
-#: one SYSID_THISMAV (a live stream is never reordered so; a re-delivered burst falls behind once)
-TWO_CLOCKS_TIMES = 3
-TWO_CLOCKS_WINDOW = 10.0
 #: s of wall time health names bearings of a vehicle lost in transit (beyond its sensor's cache),
 #: or refused for a time in a gap of its telemetry (its frames lost on the way)
 MISSED_WINDOW = 60.0
@@ -141,46 +125,6 @@ ATTITUDE_GRACE = 2.0
 #: position (a vehicle waiting for a target); longer than ATTITUDE_GRACE, so that input held
 #: up on the way (a stalled link, then a burst) is not taken for a missing ATTITUDE
 ATTITUDE_WALL_GRACE = 10.0
-
-
-class Link(enum.StrEnum):
-    """A vehicle's MAVLink link, as the service sees it."""
-
-    WAITING = "waiting"
-    CONFIGURING = "configuring"
-    READY = "ready"
-    CONNECTED = "connected"   # heard, the mission completed: nothing sets it up again
-    LOST = "lost"
-    REBOOTED = "rebooted"
-
-
-class Phase(enum.StrEnum):
-    """Where a vehicle is in its current step."""
-
-    IDLE = "idle"
-    MOVING = "moving"
-    AWAITING_BEARING = "awaiting-bearing"
-    COMPLETING = "completing"
-    DONE = "done"
-    OUT = "out"
-    NO_BEARINGS = "no-bearings"   # held: it moved max_moves_without_bearing times without a new bearing
-
-
-class Control(enum.StrEnum):
-    """Who drives a vehicle: the service, or a human at a ground station (who always wins)."""
-
-    SERVICE = "service"
-    OPERATOR = "paused-by-operator"
-
-
-class Mission(enum.StrEnum):
-    """The mission's state (journaled on every transition)."""
-
-    IDLE = "idle"
-    RUNNING = "running"
-    PAUSED = "paused"
-    STOPPED = "stopped"
-    COMPLETED = "completed"
 
 
 def bearing_key(sensor: str, seq: int, time: float, azimuth: float) -> tuple:
@@ -306,7 +250,7 @@ class VehicleState:
     #: telemetry, one the report gate holds back, or the first plan after a hand-back waiting
     #: for the frames that arrived before it (:attr:`handback_at`)
     resume_pending: bool = False
-    #: clock s its operator handed it back (live: :meth:`VehicleControl.release_operator`): its
+    #: clock s its operator handed it back (live: :meth:`Handover.release`): its
     #: first plan waits for the frames of it that arrived before then to be taken
     #: (:meth:`ServiceCore._drained_to_handback`); None: nothing to wait for (planned since, or restored)
     handback_at: float | None = None
@@ -315,7 +259,7 @@ class VehicleState:
     #: heartbeat after BOOT_SILENCE s without one or with its telemetry behind its newest):
     #: (the reason it is its operator's if it is not a reboot, wall s, vehicle clock s of its
     #: newest sample then: when its operator took it, if so); judged by its clock
-    #: (:meth:`VehicleControl._judge_boot_like`)
+    #: (:meth:`~robustloc.service.reboots.RebootWatch.judge_boot_like`)
     boot_like: tuple[str, float, float] | None = None
     #: (system, clock s) of the last other ground station heard driving it: a command on its
     #: key, or the vehicle's accepted answer to one (also while its link is lost)
@@ -588,6 +532,10 @@ class VehicleControl:
         self.destination_watch = DestinationWatch(self)
         self.origin_watch = OriginWatch(self)
         self.source_filter = SourceFilter(self)
+        self.reboot_watch = RebootWatch(self)
+        self.step_budget = StepBudget(self)
+        self.asks = VehicleAsks(self)
+        self.handover = Handover(self)
 
     def heard_at(self, vs: VehicleState) -> float | None:
         """Clock s the vehicle's autopilot's heartbeat last arrived: the transport's stamp
@@ -617,7 +565,7 @@ class VehicleControl:
             self.counters["mavlink.ack_for_other"] += 1
             if ack.accepted and ack.command in TAKEOVER_COMMANDS:
                 vs.station_heard = (ack.target_system, arrived)
-                self._taken_by_station(vs, f"system {ack.target_system} commanded it "
+                self.handover.by_station(vs, f"system {ack.target_system} commanded it "
                                            f"({autopilot.command_name(ack.command)}, accepted)")
             return
         vs.commands_unanswered = 0   # it answers the service's commands (whatever it answered)
@@ -665,7 +613,7 @@ class VehicleControl:
                 # its clock far behind its position's: ArduPilot sends ATTITUDE from its boot, but
                 # LOCAL_POSITION_NED only once its EKF has an origin, so a reboot shows here first
                 self.counters["mavlink.attitude_clock_back"] += 1
-                self._clock_back(vs, tm.time, now, arrived)
+                self.reboot_watch.clock_back(vs, tm.time, now, arrived)
             if math.isfinite(tm.yaw) and abs(tm.yaw) <= 2 * math.pi:
                 vs.yaw = tm.yaw
                 vs.rates.attitude(tm.time)
@@ -711,91 +659,69 @@ class VehicleControl:
         if vs.failsafe.wait is not None and self.failsafe_watch.judge_wait(vs) and vs.link == Link.CONFIGURING:
             self._configure(vs, now)
 
-    def handle_other_station(self, vehicle: int, msg: Any, arrived: float | None = None) -> None:
-        """A message another node (not the service) sent to ``vehicle`` on its command key:
-        one that drives it (:func:`autopilot.takeover_by`) is a ground station taking it.
-        ``arrived``: clock s the transport delivered it (None: now, nothing stamped it), the
-        time base its failsafe's evidence is judged on (:func:`failsafe_evidence`), as the
-        vehicle's own frames are."""
-        vs = self.vehicles.get(vehicle)
-        what = None if vs is None else autopilot.takeover_by(msg, vehicle)
-        if what is None:
-            return
-        self.counters["mavlink.other_station_command"] += 1
-        heard = self.clock() if arrived is None else arrived
-        vs.station_heard = (msg.get_srcSystem(), heard)   # also while its link is lost
-        self._taken_by_station(vs, f"system {msg.get_srcSystem()} sent it {what}")
-
-    def _taken_by_station(self, vs: VehicleState, reason: str) -> None:
-        """Another ground station drove ``vs``: paused by its operator, if the service drives it."""
-        if not self._watching(vs):
-            return
-        self._operator_takeover(vs, reason)
-        if vs.link == Link.READY:   # no arrival timeouts or re-sends while it is someone else's
-            vs.link = Link.CONFIGURING
-
-    def _may_ask(self, vs: VehicleState, failsafe_read: bool = False) -> bool:
-        """A request that changes nothing on the vehicle (for its origin, a telemetry rate, a
-        read of its failsafe's parameters) may go to ``vs``: its link is configuring, ready
-        or connected and it is the service's (never one an operator took over); and, but for
-        a failsafe read (``failsafe_read``: the parameters decide whose it is), its clock was
-        seen to go on and it is not one that may be its operator's
-        (:attr:`FailsafeFacts.wait`). Never a rebooted one."""
-        if vs.link not in (Link.CONFIGURING, Link.READY, Link.CONNECTED) or vs.control != Control.SERVICE:
-            return False
-        return failsafe_read or (vs.failsafe.wait is None and vs.clock_checked)
-
-    def ask_origins(self, now: float) -> None:
-        """Request each vehicle's GPS_GLOBAL_ORIGIN (:meth:`OriginWatch.ask`) that the service
-        may ask (:meth:`_may_ask`; a rebooted one's new origin would be ignored). In any mission
-        state (idle before a start too: a view maps through the origin before the first plan):
-        the request only asks the vehicle to send a message, it changes nothing on it."""
-        for vs in self.vehicles.values():
-            if self._may_ask(vs):
-                self.origin_watch.ask(vs, now)
-
-    def ask_failsafe_params(self, now: float) -> None:
-        """With ``auto_resume_after_own_failsafe``, read each vehicle's failsafe parameters
-        (:meth:`FailsafeWatch.ask_params`). A read changes nothing on the vehicle; it goes
-        only to one whose link is configuring, ready or connected and that is the service's
-        (also while its failsafe's words are awaited: they decide whose it is), never to one
-        an operator took over."""
-        if not self.config.auto_resume_after_own_failsafe:
-            return
-        for vs in self.vehicles.values():
-            if self._may_ask(vs, failsafe_read=True):
-                self.failsafe_watch.ask_params(vs, now)
-
-    def ask_telemetry_rates(self, now: float) -> None:
-        """Ask each vehicle for the telemetry the service reads at ``telemetry_rate_hz``
-        (:meth:`TelemetryRates.ask`): of a vehicle whose link is configuring, ready or
-        connected, whose clock was seen to go on, and that is the service's (never of one an
-        operator took over, nor while it may be its operator's:
-        :attr:`FailsafeFacts.wait`)."""
-        if self.config.telemetry_rate_hz <= 0:
-            return
-        for vs in self.vehicles.values():
-            if self._may_ask(vs):
-                self.telemetry_rates.ask(vs, now)
-
     def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float, arrived: float) -> None:
-        """The autopilot's heartbeat, taken at ``now``, that arrived at ``arrived`` (clock s)."""
-        vehicle = vs.vehicle
+        """The autopilot's heartbeat, taken at ``now``, that arrived at ``arrived`` (clock s): what
+        it is judged against (:meth:`_judged_against`), whether it shows a change the service did
+        not make (:meth:`_uncommanded`), the link coming up (:meth:`_link_up`), whose change it was
+        (:meth:`Handover.judge_change`), then the link toward GUIDED and armed."""
         if vs.link == Link.LOST and vs.lost_heard is not None and arrived <= vs.lost_heard:
             # it arrived before the verdict and queued behind a backlog: not the link back, and
             # its mode is not taken either (the heartbeat that brings the link back is judged
             # against the mode known before the loss, as after any outage)
             self.counters["vehicle.heartbeat_before_lost"] += 1
             return
-        # an autopilot is silent while it boots: only a heartbeat that arrived after a silence
-        # can be its first (not one that came in its steady rhythm while the worker was stuck)
+        silent = self._after_silence(vs, arrived)
+        heard_before, vs.hb_wall, vs.hb_heard = vs.hb_heard, now, arrived
+        self.origin_watch.heard(vs, now)
+        before, restored, sent_before, heard_only = self._judged_against(vs)
+        vs.mode = hb.custom_mode
+        vs.armed = hb.armed
+        guided = vs.mode == GUIDED and vs.armed
+        if vs.reports.gate is not None and not guided:
+            # out of GUIDED/armed, the wait for its reported destination has nothing left to
+            # tell: the next GUIDED is judged by its mode change (the service's own or an
+            # operator's), and Rover enters GUIDED with no destination to report
+            vs.reports.stop_waiting()
+        uncommanded = self._uncommanded(vs, before, restored)
+        if vs.link in (Link.WAITING, Link.LOST):
+            self._link_up(vs, now, arrived, after_restart=restored or sent_before,
+                          as_heard=heard_only and not uncommanded)
+        if before is not None and not before[1] and vs.armed and \
+                vs.mode not in (GUIDED, autopilot.Mode.INITIALISING) and vs.control == Control.SERVICE:
+            # armed in a pilot's mode: the service arms only in GUIDED (_configure), so someone
+            # else armed it to drive, whether or not a mission runs (as when first heard armed)
+            self.handover.take(vs, f"armed in mode {vs.mode} without a command of the service")
+        if (uncommanded and self.handover.watching(vs)) or (
+                vs.link == Link.READY and not guided and self.handover.commanding(vs)):
+            # the service did not command this: a pilot, a ground station, a failsafe, a reboot
+            self.handover.judge_change(vs, before, restored, silent, heard_before, now, arrived)
+            if vs.link == Link.READY:
+                self._left_guided(vs)
+        if self.mission == Mission.COMPLETED and vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED):
+            # the mission is over (it never runs again): the link says what the vehicle is in
+            vs.link = Link.READY if guided else Link.CONNECTED
+        if vs.link == Link.CONFIGURING:
+            self._configure(vs, now)
+
+    def _after_silence(self, vs: VehicleState, arrived: float) -> bool:
+        """A heartbeat of ``vs`` that arrived at ``arrived`` came after BOOT_SILENCE s without one
+        (or is its first). An autopilot is silent while it boots: only a heartbeat that arrived
+        after a silence can be its first (not one that came in its steady rhythm while the
+        worker was stuck); after a silence of all its messages, its rates are measured again."""
         silent = vs.hb_heard is None or arrived - vs.hb_heard > BOOT_SILENCE
         quiet, vs.quiet_longest = vs.quiet_longest, 0.0
         if silent and vs.hb_heard is not None and quiet > BOOT_SILENCE:
             # maybe its boot (all of it silent, not a heartbeat lost beside its telemetry)
             self.telemetry_rates.after_silence(vs)
-        heard_before, vs.hb_wall, vs.hb_heard = vs.hb_heard, now, arrived
-        self.origin_watch.heard(vs, now)
+        return silent
+
+    @staticmethod
+    def _judged_against(vs: VehicleState) -> tuple[tuple[int, bool] | None, bool, bool, bool]:
+        """What a heartbeat of ``vs`` is judged against, before its mode is taken: (``before``,
+        the mode and arming it is compared with, None: nothing; ``restored``, that is what the
+        journal says the service left it in; ``sent_before``, the journal holds a target of the
+        service's with no such fact; ``heard_only``, the journal's is only what was heard before
+        its link was lost)."""
         # the first heartbeat after a restart of ours is judged against what the journal says
         # the service left the vehicle in, as one after a lost link against the last one heard
         restored = vs.mode is None and vs.left_as is not None
@@ -806,14 +732,12 @@ class VehicleControl:
         sent_before = vs.mode is None and not restored and bool(vs.reports.own)
         before = vs.left_as if restored else None if vs.mode is None else (vs.mode, vs.armed)
         heard_only, vs.left_heard = restored and vs.left_heard, False
-        vs.mode = hb.custom_mode
-        vs.armed = hb.armed
-        guided = vs.mode == GUIDED and vs.armed
-        if vs.reports.gate is not None and not guided:
-            # out of GUIDED/armed, the wait for its reported destination has nothing left to
-            # tell: the next GUIDED is judged by its mode change (the service's own or an
-            # operator's), and Rover enters GUIDED with no destination to report
-            vs.reports.stop_waiting()
+        return before, restored, sent_before, heard_only
+
+    @staticmethod
+    def _uncommanded(vs: VehicleState, before: tuple[int, bool] | None, restored: bool) -> bool:
+        """The heartbeat just taken (``vs.mode``, ``vs.armed``) shows a change from ``before`` that
+        the service did not make; the change of its own it shows is no longer expected."""
         # the change the service commanded itself (a stop's HOLD, a hold for bearings): only
         # the part it commanded (a HOLD is its own, a disarm with it is not)
         own_mode, own_disarm = False, False
@@ -834,103 +758,55 @@ class VehicleControl:
         own_guided = vs.mode == GUIDED and vs.guided_asked
         if vs.mode == GUIDED:
             vs.guided_asked = False
-        uncommanded = before is not None and autopilot.Mode.INITIALISING not in (before[0], vs.mode) and (
+        return before is not None and autopilot.Mode.INITIALISING not in (before[0], vs.mode) and (
             (vs.mode != before[0] and not own_guided and not own_mode) or (before[1] and not vs.armed
                                                                             and not own_disarm))
-        if vs.link in (Link.WAITING, Link.LOST):
-            back = vs.link == Link.LOST
-            log.info("vehicle %d heartbeat %s", vehicle, "back" if back else "seen")
-            if back:
-                self.counters["vehicle.heartbeat_back"] += 1
-            # after a lost link, or a restart of ours with its telemetry restored from the
-            # journal, the vehicle may have rebooted meanwhile: see its clock go on first
-            vs.clock_checked = not (vs.telemetry or vs.pose_times)
-            vs.link = Link.CONFIGURING
-            if back or restored or sent_before:   # the service's link to it was down: lost, or the service was
-                vs.back_wall, vs.back_after_restart = arrived, restored or sent_before
-                if guided and vs.control == Control.SERVICE:
-                    # its destination may be an operator's now: seen before any target is sent
-                    self.destination_watch.await_report(vs, arrived, now)
-                elif heard_only and not uncommanded and vs.armed and vs.control == Control.SERVICE and \
-                        vs.mode not in (GUIDED, autopilot.Mode.INITIALISING):
-                    # the journal shows only what was heard before its link was lost (handed back, or
-                    # first heard, not yet GUIDED and armed): the same armed pilot's mode may be a
-                    # station's made since (a HOLD over a HOLD) or its failsafe's, as when first heard
-                    self._operator_takeover(vs, f"armed in mode {vs.mode} when heard after the restart, its link "
-                                                "lost before it while not yet GUIDED and armed by the service")
-            elif vs.armed and vs.mode not in (GUIDED, autopilot.Mode.INITIALISING):
-                # armed in a pilot's mode when first heard, and not by the service (the
-                # journal shows it left it no such state): its operator's. Armed in GUIDED,
-                # the mode an autopilot takes a guidance computer's targets in, it waits for
-                # one (the service's earlier session, or an operator who set it up for it)
-                self._operator_takeover(vs, f"armed in mode {vs.mode} when first heard: armed by someone else, "
-                                            "not by the service")
-            if not back and self.mission == Mission.IDLE and self.config.autostart:
-                self._set_mission(Mission.RUNNING, f"autostart: vehicle {vehicle} heard")
-        if before is not None and not before[1] and vs.armed and \
-                vs.mode not in (GUIDED, autopilot.Mode.INITIALISING) and vs.control == Control.SERVICE:
-            # armed in a pilot's mode: the service arms only in GUIDED (_configure), so someone
-            # else armed it to drive, whether or not a mission runs (as when first heard armed)
-            self._operator_takeover(vs, f"armed in mode {vs.mode} without a command of the service")
-        if (uncommanded and self._watching(vs)) or (vs.link == Link.READY and not guided and self._commanding(vs)):
-            # the service did not command this: a pilot, a ground station, a failsafe, a reboot.
-            # Seen just after the link came back, or on the service's restart (heartbeats of
-            # the outage arrive first), a failsafe's mode, still armed, is most likely the
-            # vehicle's failsafe for the service's own lost link (FAILSAFE_MODES); a disarm or
-            # a pilot's mode never is (FailsafeWatch.window_open) ...
-            back = self.failsafe_watch.window_open(vs, arrived)
-            # ... and only when the vehicle's own words say it was its GCS failsafe and no other
-            # station was heard driving it (failsafe_watch.failsafe_evidence): a station's HOLD made
-            # while the service heard nothing looks the same on the wire
-            auto, said, why_not = self.failsafe_watch.judge_return(vs, back)
-            if not (auto and said):
-                where = ("" if not back else " while the service was down" if vs.back_after_restart
-                         else " while its link was lost")
-                # into GUIDED from another mode (a ground station's "guided") is no leaving of it
-                entered = vs.mode == GUIDED and before is not None and before[0] != GUIDED
-                reason = (f"{'entered GUIDED' if entered else 'left GUIDED/armed'} (mode {vs.mode}, armed "
-                          f"{vs.armed}) without a command of the service" + where
-                          + ("" if back else self.failsafe_watch.note(vs, heard_before, arrived)))
-                if auto and said is None and vs.failsafe.wait is None:
-                    self.failsafe_watch.await_words(vs, reason, arrived)   # nothing sent until they come
-                elif auto:
-                    self._operator_takeover(vs, reason + NOT_RESUMED + (why_not or CHANGED_BEFORE_WORDS))
-                elif not vs.armed and vs.mode != GUIDED and (vs.telemetry or vs.pose_times) and (
-                        silent or vs.back_since is not None):
-                    # what an autopilot's first heartbeat after its boot looks like (disarmed, its
-                    # INITIAL_MODE), after a silence or with its telemetry gone back: its clock
-                    # tells a reboot from a ground station's change; nothing is sent until it does
-                    # (no command before a telemetry sample in order, no on_complete action)
-                    vs.boot_like, vs.clock_checked = (reason, now, vs.newest_time), False
-                    self.counters["vehicle.boot_like_change"] += 1
-                else:   # journaled before the link changes below
-                    self._operator_takeover(vs, reason, since=self._journal_newest(vs) if restored else None)
-            if vs.link == Link.READY:
-                # said once: a takeover's own line (_operator_takeover) already says it
-                log.log(logging.INFO if vs.control == Control.OPERATOR else logging.WARNING,
-                        "vehicle %d left GUIDED/armed (%s, %s)", vehicle, autopilot.mode_name(vs.mode),
-                        "armed" if vs.armed else "disarmed")
-                vs.link = Link.CONFIGURING
-                vs.clock_checked = not (vs.telemetry or vs.pose_times)
-        if self.mission == Mission.COMPLETED and vs.link in (Link.CONFIGURING, Link.READY, Link.CONNECTED):
-            # the mission is over (it never runs again): the link says what the vehicle is in
-            vs.link = Link.READY if guided else Link.CONNECTED
-        if vs.link == Link.CONFIGURING:
-            self._configure(vs, now)
+
+    def _link_up(self, vs: VehicleState, now: float, arrived: float, after_restart: bool, as_heard: bool) -> None:
+        """The first heartbeat of ``vs`` (waiting), or the one that brings its lost link back, or
+        the first after a restart of ours (``after_restart``): configuring, its clock to be seen
+        going on, and one armed in a pilot's mode is its operator's (``as_heard``: judged as when
+        first heard, the journal holding only what was heard before its link was lost)."""
+        back = vs.link == Link.LOST
+        log.info("vehicle %d heartbeat %s", vs.vehicle, "back" if back else "seen")
+        if back:
+            self.counters["vehicle.heartbeat_back"] += 1
+        # after a lost link, or a restart of ours with its telemetry restored from the
+        # journal, the vehicle may have rebooted meanwhile: see its clock go on first
+        vs.clock_checked = not (vs.telemetry or vs.pose_times)
+        vs.link = Link.CONFIGURING
+        if back or after_restart:   # the service's link to it was down: lost, or the service was
+            vs.back_wall, vs.back_after_restart = arrived, after_restart
+            if vs.mode == GUIDED and vs.armed and vs.control == Control.SERVICE:
+                # its destination may be an operator's now: seen before any target is sent
+                self.destination_watch.await_report(vs, arrived, now)
+            elif as_heard and vs.armed and vs.control == Control.SERVICE and \
+                    vs.mode not in (GUIDED, autopilot.Mode.INITIALISING):
+                # the journal shows only what was heard before its link was lost (handed back, or
+                # first heard, not yet GUIDED and armed): the same armed pilot's mode may be a
+                # station's made since (a HOLD over a HOLD) or its failsafe's, as when first heard
+                self.handover.take(vs, f"armed in mode {vs.mode} when heard after the restart, its link "
+                                       "lost before it while not yet GUIDED and armed by the service")
+        elif vs.armed and vs.mode not in (GUIDED, autopilot.Mode.INITIALISING):
+            # armed in a pilot's mode when first heard, and not by the service (the
+            # journal shows it left it no such state): its operator's. Armed in GUIDED,
+            # the mode an autopilot takes a guidance computer's targets in, it waits for
+            # one (the service's earlier session, or an operator who set it up for it)
+            self.handover.take(vs, f"armed in mode {vs.mode} when first heard: armed by someone else, "
+                                   "not by the service")
+        if not back and self.mission == Mission.IDLE and self.config.autostart:
+            self._set_mission(Mission.RUNNING, f"autostart: vehicle {vs.vehicle} heard")
 
     @staticmethod
-    def _journal_newest(vs: VehicleState) -> float:
-        """Vehicle clock s of the newest sample of ``vs`` the journal holds (its newest pose and
-        planning sample, :attr:`VehicleState.anchors`): when a change its first heartbeat after
-        a restart shows was made is not known, only that the service, still up then, had not
-        seen it. A takeover made while the service was down is dated there, not at the newest
-        live sample, which may have come before that heartbeat: a bearing taken after the date
-        is the operator's (it completes no step of the service's), the human's side of the
-        doubt (no message of the vehicle dates a mode change or a disarm)."""
-        times = [a[0] for a in vs.anchors]
-        if vs.pose_times is not None and len(vs.pose_times):
-            times.append(float(vs.pose_times[-1]))
-        return max(times) if times else vs.newest_time
+    def _left_guided(vs: VehicleState) -> None:
+        """A ready ``vs`` left GUIDED/armed without a command of the service: configuring, its
+        clock to be seen going on (said once: a takeover's own line, :meth:`Handover.take`,
+        already says whose it is)."""
+        log.log(logging.INFO if vs.control == Control.OPERATOR else logging.WARNING,
+                "vehicle %d left GUIDED/armed (%s, %s)", vs.vehicle, autopilot.mode_name(vs.mode),
+                "armed" if vs.armed else "disarmed")
+        vs.link = Link.CONFIGURING
+        vs.clock_checked = not (vs.telemetry or vs.pose_times)
 
     def _on_position(self, vs: VehicleState, pos: LocalPosition, now: float, arrived: float) -> None:
         vehicle = vs.vehicle
@@ -956,24 +832,24 @@ class VehicleControl:
         vs.position_refused = None
         if t < vs.newest_time:
             self.counters["mavlink.telemetry_out_of_order"] += 1
-            self._clock_back(vs, t, now, arrived)
+            self.reboot_watch.clock_back(vs, t, now, arrived)
             return
         if vs.telemetry and vs.link != Link.LOST and t > vs.telemetry_time + MAX_TELEMETRY_JUMP:
             self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED time {t:.3f} s jumps "
                                    f"{t - vs.telemetry_time:.0f} s ahead")
             return
-        if self._clock_restarted(vs, t, arrived):
-            self._rebooted(vs, t, now, how=f"its clock restarted: {t:.3f} s came "
-                                           f"{vs.newest_time + arrived - vs.newest_arrived - t:.1f} s behind its "
-                                           f"clock carried on from {vs.newest_time:.3f} s")
+        if clock_restarted(vs, t, arrived):
+            self.reboot_watch.rebooted(vs, t, now, how=f"its clock restarted: {t:.3f} s came "
+                                                       f"{vs.newest_time + arrived - vs.newest_arrived - t:.1f} s "
+                                                       f"behind its clock carried on from {vs.newest_time:.3f} s")
             return
         if vs.back_since is not None:
-            self._went_on_after_falling_behind(vs, arrived)
+            self.reboot_watch.went_on_after_falling_behind(vs, arrived)
         vs.back_since, vs.back_count = None, 0
         vs.telemetry.append((t, x, y))
         vs.newest_arrived = arrived
         if vs.boot_like is not None:   # its clock went on: no reboot, someone else's change
-            self._judge_boot_like(vs)
+            self.reboot_watch.judge_boot_like(vs)
         if vs.suspect:   # the clock went on after all: check them as they came
             suspect, vs.suspect = vs.suspect, []
             for b, unix_time in suspect:
@@ -1012,36 +888,6 @@ class VehicleControl:
             vs.phase, vs.arrival_time, vs.arrival_wall = Phase.AWAITING_BEARING, arrival, now
             vs.plan_time = None
 
-    def _judge_boot_like(self, vs: VehicleState, now: float | None = None) -> None:
-        """Judge a change that looked like a boot (:attr:`VehicleState.boot_like`): with
-        ``now`` (a tick), only once BOOT_LIKE_WAIT s (or two telemetry periods) passed with no
-        telemetry sample at all since (none behind its newest either: that is a reboot being
-        confirmed, :meth:`_clock_back`); without, at once (a sample in order came: its clock went
-        on). Not a reboot, the change is its operator's, as any the service did not make."""
-        reason, wall, since = vs.boot_like
-        if now is not None and (vs.back_since is not None or self._waited(wall, now) <= max(
-                BOOT_LIKE_WAIT, 2.0 * vs.telemetry_period())):
-            return
-        vs.boot_like = None
-        if vs.link != Link.REBOOTED:
-            self._operator_takeover(vs, reason, since=since)   # taken at the heartbeat that showed it
-
-    def _went_on_after_falling_behind(self, vs: VehicleState, now: float) -> None:
-        """Its telemetry is in order again after samples behind the newest (the sample that
-        shows it arrived at ``now``). Again and again (TWO_CLOCKS_TIMES within TWO_CLOCKS_WINDOW
-        s of their arrivals) it is two clocks on one key: a second
-        autopilot with the same SYSID_THISMAV, whose heartbeats (MANUAL, disarmed) also pause
-        the vehicle by its operator. Health names it while it lasts (warned and counted once
-        an episode)."""
-        vs.interleaved.append(now)
-        if len(vs.interleaved) < TWO_CLOCKS_TIMES or now - vs.interleaved[0] > TWO_CLOCKS_WINDOW:
-            return
-        if vs.two_clocks_wall is None or now - vs.two_clocks_wall > TWO_CLOCKS_WINDOW:
-            self.counters["vehicle.two_clocks"] += 1
-            log.warning("vehicle %d: its telemetry comes on two clocks: two autopilots with SYSID_THISMAV %d?",
-                        vs.vehicle, vs.vehicle)
-        vs.two_clocks_wall = now
-
     def _register_without_heading(self, vs: VehicleState, now: float) -> None:
         """No ATTITUDE ATTITUDE_GRACE s of the vehicle's clock after its first position (or
         ATTITUDE_WALL_GRACE s of the service's when its telemetry stopped): the start pose at
@@ -1058,74 +904,6 @@ class VehicleControl:
         early, vs.early = vs.early, []
         for b, unix_time in early:
             self._check_bearing(vs, b, now, unix_time)
-
-    def _clock_back(self, vs: VehicleState, t: float, now: float, arrived: float) -> None:
-        """A telemetry sample behind the newest: reordered, re-delivered (a burst, after a
-        restart), or the vehicle's clock restarted. Only samples that keep coming behind for
-        REBOOT_CONFIRM s of their arrivals (and REBOOT_SAMPLES of them, none in order between:
-        a live stream is never that far out of order) are a reboot: then the vehicle's
-        clock, and with it its poses and bearings, can no longer be tied to its track, and
-        after a reboot an autopilot may also have a new local origin. The vehicle leaves the
-        mission (:meth:`_rebooted`)."""
-        if vs.back_since is None:
-            vs.back_since, vs.back_count = arrived, 0
-        vs.back_count += 1
-        if vs.back_count >= REBOOT_SAMPLES and arrived - vs.back_since >= REBOOT_CONFIRM:
-            self._rebooted(vs, t, now)
-
-    def _clock_restarted(self, vs: VehicleState, t: float, arrived: float) -> bool:
-        """A live sample at ``t`` (in order, arrived at ``arrived``), the first after a
-        boot-like heartbeat (:attr:`VehicleState.boot_like`) or after samples behind the
-        newest, whose clock lags the vehicle's clock carried on from the newest sample (by the
-        arrivals between them) by REBOOT_LAG s or more: its clock restarted, and its new clock
-        overtook the newest sample before REBOOT_CONFIRM s of samples behind it confirmed the
-        reboot (:meth:`_clock_back`). A live stream's clock keeps pace with its arrivals; an
-        outage's recovered frames come late (``catching_up``), and are not judged so."""
-        if vs.newest_arrived is None or vs.catching_up or not vs.telemetry \
-                or (vs.boot_like is None and vs.back_since is None):
-            return False
-        return vs.newest_time + (arrived - vs.newest_arrived) - t >= REBOOT_LAG
-
-    def _rebooted(self, vs: VehicleState, t: float, now: float, how: str | None = None) -> None:
-        """Take a rebooted vehicle out: never commanded again (not even to GUIDED and armed,
-        which a heartbeat after the reboot would otherwise start), its bearings refused,
-        reported (``link`` rebooted, ``vehicle.rebooted``, health degraded). The mission goes
-        on with the others; with none left it stops. ``how``: how its clock showed it (None:
-        it went back from the newest sample to ``t``)."""
-        newest = vs.newest_time
-        # the journal's, serve's line's and the refusal's words of it
-        said = f"telemetry at {t:.3f} s after {newest:.3f} s" if how is None else how
-        refused = f"its clock went back from {newest:.1f} s to {t:.1f} s" if how is None else how
-        how = f"its clock went back from {newest:.3f} s to {t:.3f} s" if how is None else how
-        # journaled (with the mission's stop it causes, in one transaction) before anything
-        # changes: a restart keeps it out
-        fact = ("control", vs.vehicle, self._link_fact(vs, "rebooted", how))
-        stops = self.mission in (Mission.RUNNING, Mission.PAUSED) and all(
-            o is vs or o.phase == Phase.OUT for o in self.vehicles.values())
-
-        def out() -> None:
-            # the one line an operator reads of it: what it means and what to do, which a
-            # pause's line said just before (its boot's heartbeat) would otherwise contradict
-            log.warning("vehicle %d rebooted: %s; out of the mission%s, never commanded again (a resume is "
-                        "refused): start serve on a new --journal to drive it",
-                        vs.vehicle, said, " (every vehicle rebooted: the mission stopped)" if stops else "")
-            self.counters["vehicle.rebooted"] += 1
-            vs.phase, vs.journaled_link = Phase.OUT, "rebooted"
-            vs.link, vs.target, vs.arrival_time = Link.REBOOTED, None, None
-            vs.boot_like = None   # its boot's MANUAL (or INITIAL_MODE), disarmed: no operator's
-            for b in [h for _w, h in vs.held] + [s for s, _unix in vs.suspect]:
-                self.reject("bearing", f"vehicle {vs.vehicle} rebooted: bearing at {b.time:.3f} s not used",
-                            publish=False)
-            vs.held, vs.suspect = [], []
-            self.reject("vehicle", f"vehicle {vs.vehicle} rebooted ({refused}): out of the mission, no longer commanded")
-
-        if stops:
-            self._set_mission(Mission.STOPPED, "every vehicle rebooted", also=[fact], then=out)
-            return
-        self.journal.append_many([fact])
-        out()
-        if self.mission in (Mission.RUNNING, Mission.PAUSED):
-            self._check_completion()
 
     def _configure(self, vs: VehicleState, now: float) -> None:
         """Toward GUIDED and armed: observe, and command only a vehicle the service
@@ -1192,15 +970,6 @@ class VehicleControl:
         self.out.send(vs.vehicle, autopilot.position_target(vs.vehicle, x, y, int(1000 * vs.telemetry_time),
                                                             self.config.autopilot_component))
 
-    def end_failsafe_wait(self, vs: VehicleState, now: float, reason: str) -> None:
-        """The operator hands ``vs`` to the service while its failsafe's words are awaited
-        (:attr:`FailsafeFacts.wait`; a resume naming it): the wait ends as if they had
-        come (nothing is left to judge), counted, and the vehicle is configured (GUIDED, armed)."""
-        self.failsafe_watch.end_wait(vs, reason)
-        vs.last_command_wall, vs.configure_commands = -math.inf, 0
-        if vs.link == Link.CONFIGURING:
-            self._configure(vs, now)
-
     def _retry_withheld(self, vs: VehicleState, now: float) -> None:
         """The one re-try of what :meth:`_resume_vehicle` left for later
         (:attr:`VehicleState.resume_pending`: a restored target waiting for live telemetry,
@@ -1231,81 +1000,6 @@ class VehicleControl:
                 self.counters["vehicle.handback_waited"] += 1
                 return
             self._plan_and_send(vs, now)
-
-    def _check_budgets(self, vs: VehicleState) -> None:
-        if self.config.max_steps and vs.steps >= self.config.max_steps:
-            vs.phase = Phase.DONE
-        if self.mission == Mission.COMPLETED:
-            return   # a step whose bearing came after the end (a lowered budget): counted, nothing more
-        snap = self.snapshot
-        if (self.config.covariance_budget > 0 and snap is not None and snap.observable
-                and math.sqrt(max(np.linalg.eigvalsh(snap.source_cov)[-1], 0.0)) <= self.config.covariance_budget):
-            def done() -> None:
-                for other in self.vehicles.values():
-                    other.phase = Phase.DONE
-
-            self._set_mission(Mission.COMPLETED,
-                              f"covariance budget met: sigma_max <= {self.config.covariance_budget} m", then=done)
-            return
-        self._check_completion()
-
-    def _over_budget(self, n: int) -> tuple[list[VehicleState], str | None]:
-        """If ``max_steps`` were lowered to ``n``: the vehicles that have done that many steps
-        or more, done at once with no further step (the one each may be driving to is left
-        unfinished), and the mission's completion reason when that leaves no vehicle to
-        drive, else None. Changes nothing: the change is journaled first."""
-        if not n or self.mission not in (Mission.RUNNING, Mission.PAUSED, Mission.STOPPED):
-            return [], None
-        # a step whose bearing is staged is done: the coming update counts it
-        staged = self._staged_steps()
-        steps = {vs.vehicle: vs.steps + (vs.vehicle in staged) for vs in self.vehicles.values()}
-        over = [vs for vs in self.vehicles.values() if steps[vs.vehicle] >= n and vs.phase != Phase.OUT]
-        left = [o for o in self.vehicles.values() if o not in over and o.phase not in (Phase.DONE, Phase.OUT)]
-        if not over or left:
-            return over, None
-        done = ", ".join(f"vehicle {vs.vehicle}: {steps[vs.vehicle]}" for vs in over)
-        out = [o.vehicle for o in self.vehicles.values() if o.phase == Phase.OUT]
-        below = any(steps[vs.vehicle] > n for vs in over)
-        return over, (f"step budget lowered to {n} steps per vehicle, {'below' if below else 'at'} the steps done "
-                      f"({done})" + (f" (vehicles {out} rebooted and left)" if out else ""))
-
-    def _staged_steps(self) -> set[int]:
-        """The vehicles whose step's completing bearing is staged (the coming update counts the step)."""
-        return {v for kind, v, ev in self._staged if kind == "bearing" and ev["completes_step"]}
-
-    def _under_budget_again(self, now: float) -> None:
-        """After ``max_steps`` was raised (or made 0, no budget) in a mission that is not over:
-        each vehicle done for want of steps, with fewer done than the new budget, takes part
-        again as a restart on the journal finds it (:meth:`Recovery._restore`): a step whose
-        bearing is staged is completing (the coming update counts it), the move a lowered
-        budget left unfinished goes on (arrived, or its target sent again), otherwise it is
-        planned. Only while the mission runs, and only a vehicle the service drives, is
-        commanded (:meth:`_resume_vehicle`); an operator's stays the operator's, a paused or
-        stopped mission's goes on at its ``resume`` or ``start``."""
-        n = self.config.max_steps
-        if self.mission not in (Mission.RUNNING, Mission.PAUSED, Mission.STOPPED):
-            return
-        staged = self._staged_steps()
-        again = [vs for vs in self.vehicles.values()
-                 if vs.phase == Phase.DONE and (not n or vs.steps + (vs.vehicle in staged) < n)]
-        for vs in again:
-            if vs.vehicle in staged:
-                vs.phase = Phase.COMPLETING
-            elif vs.target is not None:
-                vs.phase, vs.resends = Phase.MOVING, 0
-                self._check_arrival(vs, now)
-            else:
-                vs.phase = Phase.IDLE
-            log.info("vehicle %d: step budget raised to %s: %s again", vs.vehicle, n or "none", vs.phase)
-            if vs.link == Link.READY and self.mission == Mission.RUNNING:
-                self._resume_vehicle(vs, now)
-
-    def _check_completion(self) -> None:
-        phases = [o.phase for o in self.vehicles.values()]
-        if Phase.DONE in phases and all(p in (Phase.DONE, Phase.OUT) for p in phases):
-            out = [o.vehicle for o in self.vehicles.values() if o.phase == Phase.OUT]
-            self._set_mission(Mission.COMPLETED, f"step budget met: {self.config.max_steps} steps per vehicle"
-                              + (f" (vehicles {out} rebooted and left)" if out else ""))
 
     def _set_mission(self, state: Mission, reason: str, also: list | None = None,
                      then: Callable[[], None] | None = None) -> None:
@@ -1425,61 +1119,6 @@ class VehicleControl:
         if self._suppressed:       # the coalesced refusals' counts, before the outputs close
             self.publish_diagnostics()
         self.say_gate_restarts(self.clock(), force=True)   # the restarts held back, if any
-
-    def _commanding(self, vs: VehicleState) -> bool:
-        """The service drives ``vs`` now (or is configuring it to): a change it did not make is an
-        operator's."""
-        return (vs.control == Control.SERVICE and vs.link in (Link.READY, Link.CONFIGURING)
-                and self.mission in (Mission.RUNNING, Mission.PAUSED))
-
-    def _watching(self, vs: VehicleState) -> bool:
-        """A change the service did not make to ``vs`` is an operator's: while it drives the
-        vehicle (:meth:`_commanding`), and also while the mission is stopped, so that a later
-        start or resume leaves a vehicle its operator took meanwhile alone."""
-        return self._commanding(vs) or (vs.control == Control.SERVICE and vs.link in (Link.READY, Link.CONFIGURING)
-                                        and self.mission == Mission.STOPPED)
-
-    def _operator_takeover(self, vs: VehicleState, reason: str, since: float | None = None) -> None:
-        """A ground station took ``vs`` over: stop commanding it at once (journaled). ``since``:
-        vehicle clock s it was taken at (:attr:`VehicleState.operator_since`; default its newest
-        sample now)."""
-        if vs.control == Control.OPERATOR:
-            # an operator's: nothing to wait for
-            vs.reports.stop_waiting()
-            vs.failsafe.wait = None
-            return
-        since = vs.newest_time if since is None else since
-        self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.OPERATOR, "reason": reason,
-                                        **vs.takeover_fact(since)}, vehicle=vs.vehicle)
-        vs.reports.stop_waiting()
-        vs.failsafe.wait = None
-        vs.taken_over(reason, since)
-        vs.journaled_link = None   # what it is in now is the operator's: the next ready is journaled
-        self.counters["vehicle.paused_by_operator"] += 1
-        self.reject("vehicle", f"vehicle {vs.vehicle} paused by the operator: {reason}; no command until "
-                               f'{{"command": "resume", "vehicle": {vs.vehicle}}}')
-        # the one line a person beside `robustloc serve` sees at the default level
-        log.warning("vehicle %d paused by its operator (last seen in %s, %s): %s; the service sends it nothing until "
-                    "`robustloc client mission resume --vehicle %d`", vs.vehicle, autopilot.mode_name(vs.mode),
-                    "armed" if vs.armed else "disarmed", reason, vs.vehicle)
-
-    def release_operator(self, vs: VehicleState, now: float, reason: str) -> None:
-        """Hand ``vs`` back to the service (an explicit resume): journaled, then configure."""
-        self.journal.append("control", {"vehicle": vs.vehicle, "control": Control.SERVICE, "reason": reason},
-                            vehicle=vs.vehicle)
-        log.warning("vehicle %d handed back to the service (%s): GUIDED and armed again, then planned from where "
-                    "it is", vs.vehicle, reason)
-        vs.handed_back()   # (the operator's destination stands until the service's next target)
-        vs.handback_at = now   # its first plan waits for its frames from before to be taken
-        self.counters["vehicle.resumed"] += 1
-        self._count_blind_afresh(vs, reason)
-        if vs.link == Link.READY:
-            vs.link = Link.CONFIGURING
-        elif vs.link == Link.LOST:   # the service's again while its link is down: a restart must know
-            self._journal_lost(vs, "handed back while its heartbeat is lost")
-        vs.last_command_wall, vs.configure_commands = -math.inf, 0
-        if vs.link == Link.CONFIGURING:
-            self._configure(vs, now)
 
     def _send_target(self, vs: VehicleState, now: float, resend: bool = False) -> None:
         if vs.link != Link.READY or vs.control != Control.SERVICE or self.mission != Mission.RUNNING:

@@ -20,7 +20,7 @@ from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.bridges.messages import Bearing
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
-from robustloc.service.vehicles import BOOT_LIKE_WAIT, REBOOT_CONFIRM
+from robustloc.service.reboots import BOOT_LIKE_WAIT, REBOOT_CONFIRM
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
 from robustloc.sim.ardupilot import GUIDED, HOLD

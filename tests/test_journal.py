@@ -707,7 +707,7 @@ def _hand_back(rig: OneRover) -> None:
 
 def _reboot(rig: OneRover) -> None:
     """Telemetry behind the newest sample for REBOOT_CONFIRM s of wall time: its clock went back."""
-    from robustloc.service.vehicles import REBOOT_CONFIRM, REBOOT_SAMPLES
+    from robustloc.service.reboots import REBOOT_CONFIRM, REBOOT_SAMPLES
     for i in range(REBOOT_SAMPLES):
         rig.now += REBOOT_CONFIRM / (REBOOT_SAMPLES - 1)
         rig.msg(rig.mav.local_position_ned_encode(10 + i, rig.x, rig.y, 0, 0, 0, 0))

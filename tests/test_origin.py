@@ -216,7 +216,7 @@ def test_the_world_origin_is_the_first_accepted_and_stays(tmp_path):
         _origin(core, 1, elsewhere[0], elsewhere[1])                     # the same again: nothing new
         assert core.counters["vehicle.origin_mismatch"] == 1
         vs2 = core.vehicles[2]
-        core._rebooted(vs2, 0.5, 10.0)
+        core.reboot_watch.rebooted(vs2, 0.5, 10.0)
         moved = local_to_geodetic(0.0, 30.0, ORIGIN[0], ORIGIN[1])
         _origin(core, 2, moved[0], moved[1])                             # its EKF's new origin
         assert core.counters["vehicle.origin_after_reboot"] == 1

@@ -150,7 +150,7 @@ def test_a_station_heard_while_its_link_was_lost_makes_the_failsafe_the_humans(t
         vs, n = rig.core.vehicles[1], len(rig.out.sent)
         station = mavlink2.MAVLink(None, 255, 190)
         hold = station.command_long_encode(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0, 1, HOLD, 0, 0, 0, 0, 0)
-        rig.core.handle_other_station(1, mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(hold.pack(station)))[0])
+        rig.core.handover.other_station(1, mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(hold.pack(station)))[0])
         assert vs.control == "service" and vs.station_heard[0] == 255
         _say(rig, "GCS Failsafe")
         _back(rig, HOLD, 1.0)
@@ -173,9 +173,9 @@ def test_a_station_is_heard_at_its_frames_arrival_not_when_the_worker_took_it(tm
         hold = station.command_long_encode(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0, 1, HOLD, 0, 0, 0, 0, 0)
         msg = mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(hold.pack(station)))[0]
         came = rig.now - 4.0   # it arrived 4 s before the worker took it
-        rig.core.handle_other_station(1, msg, arrived=came)
+        rig.core.handover.other_station(1, msg, arrived=came)
         assert vs.station_heard == (255, came)
-        rig.core.handle_other_station(1, msg)   # nothing stamped it: the worker's clock
+        rig.core.handover.other_station(1, msg)   # nothing stamped it: the worker's clock
         assert vs.station_heard == (255, rig.now)
     finally:
         rig.journal.close()

@@ -201,7 +201,7 @@ def _station_hold(rig: Rovers, v: int = 1) -> None:
     """A station's (system 255) HOLD on ``v``'s command key, as the service hears it."""
     station = mavlink2.MAVLink(None, 255, 190)
     hold = station.command_long_encode(v, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0, 1, HOLD, 0, 0, 0, 0, 0)
-    rig.core.handle_other_station(v, mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(hold.pack(station)))[0])
+    rig.core.handover.other_station(v, mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(hold.pack(station)))[0])
 
 
 def _said(rig: Rovers, text: str, v: int = 1) -> None:

@@ -25,7 +25,7 @@ from robustloc.bridges.autopilot import GUIDED, HOLD, MANUAL
 from robustloc.bridges.mavlink_link import MavlinkLink
 from robustloc.service.config import SERVICE_SYSTEM_ID, ServiceConfig
 from robustloc.service.daemon import Service
-from robustloc.service.vehicles import REBOOT_CONFIRM
+from robustloc.service.reboots import REBOOT_CONFIRM
 from robustloc.sim.scenarios import PRESETS
 from robustloc.sim.sitl import SitlConfig, SitlVehicle
 

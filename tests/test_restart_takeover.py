@@ -317,7 +317,7 @@ def test_a_takeover_that_leaves_it_guided_and_armed_never_times_out_its_steps_be
         station = mavlink2.MAVLink(None, 255, 190)
         x, y = live.pos[1]
         goto = station.set_position_target_local_ned_encode(0, 1, 1, 1, 3580, x + 3.0, y, 0, 0, 0, 0, 0, 0, 0, 0, 0)
-        live.core.handle_other_station(1, mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(goto.pack(station)))[0])
+        live.core.handover.other_station(1, mavlink2.MAVLink(None, 0, 0).parse_buffer(bytes(goto.pack(station)))[0])
         assert vs_live.control == "paused-by-operator" and vs_live.link == "configuring", vs_live.control_reason
         _heard(live, 1, GUIDED, True, seconds=1.5)   # its operator's, in GUIDED and armed
         again = _killed_copy(live, tmp_path)

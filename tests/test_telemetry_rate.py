@@ -417,7 +417,7 @@ def test_a_reboot_taken_for_its_operators_is_asked_its_rates_once_handed_back(tm
             rig.second(mode=MANUAL, armed=False)
         assert vs.control == "paused-by-operator" and vs.link != "rebooted", (vs.control, vs.link)
         assert rig.asked_for() == [POS, ATT]          # an operator's: nothing asked
-        rig.core.release_operator(vs, rig.now, "resume request for vehicle 1")
+        rig.core.handover.release(vs, rig.now, "resume request for vehicle 1")
         rig.second()
         assert rig.asked_for() == [POS, ATT, POS]
     finally:

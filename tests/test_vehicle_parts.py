@@ -46,7 +46,7 @@ POS, ATT = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE
 
 
 class Owner:
-    """What a part uses of its VehicleControl: config, counters, reject, _send_command."""
+    """What a part uses of its VehicleControl: config, counters, reject, _send_command, handover."""
 
     def __init__(self, **config) -> None:
         self.config = SimpleNamespace(**{"autopilot_component": 1, "telemetry_rate_hz": 4.0, "command_retry": 1.0, "heartbeat_timeout": 3.0,
@@ -55,22 +55,17 @@ class Owner:
         self.counters: Counter = Counter()
         self.refused: list[tuple[str, str]] = []
         self.sent: list = []
-        self.takeovers: list[tuple[int, str]] = []   # _operator_takeover and _taken_by_station alike
+        self.takeovers: list[tuple[int, str]] = []   # Handover.take and Handover.by_station alike
         self.journaled: list = []
         self.journal = SimpleNamespace(append=lambda kind, ev, vehicle=None: self.journaled.append((kind, ev)))
         self.world_frame_origin, self.world_origin_from, self.world_origin_restored = None, None, False
         self.estimates = 0
         self.retried: list[int] = []
         self.watching = True
+        self.handover = SimpleNamespace(take=self._took, by_station=self._took, watching=lambda vs: self.watching)
 
-    def _operator_takeover(self, vs: VehicleState, reason: str) -> None:
+    def _took(self, vs: VehicleState, reason: str) -> None:
         self.takeovers.append((vs.vehicle, reason))
-
-    def _taken_by_station(self, vs: VehicleState, reason: str) -> None:
-        self.takeovers.append((vs.vehicle, reason))
-
-    def _watching(self, vs: VehicleState) -> bool:
-        return self.watching
 
     def _waited(self, since: float, now: float) -> float:
         return now - since
