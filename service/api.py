@@ -360,7 +360,7 @@ class ServiceApi:
             why = f"{command}: vehicle {vs.vehicle} held for want of bearings may move again"
             self.journal.append("control", {"vehicle": vs.vehicle, "control": vs.control, "reason": why},
                                 vehicle=vs.vehicle)
-            self._count_blind_afresh(vs, why)
+            self.own_changes.count_blind_afresh(vs, why)
             return True
         return False
 

@@ -400,7 +400,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.last_update_wall = now
         for vs in self.vehicles.values():
             if vs.phase == Phase.NO_BEARINGS and vs.bearings_used > vs.bearings_at_plan:
-                self._unhold(vs, "a bearing of its own came")
+                self.own_changes.unhold(vs, "a bearing of its own came")
         for vs in completed:
             vs.steps += 1
             vs.phase, vs.target, vs.arrival_time = Phase.IDLE, None, None
@@ -556,7 +556,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         if not self._can_plan(vs, now, blind=True):
             return
         if vs.starved(self.config.max_moves_without_bearing):
-            self._hold_for_bearings(vs, now)
+            self.own_changes.hold_for_bearings(vs, now)
             return
         plan = self._decide(vs)
         self.journal.append("plan", journaled_plan(plan), vehicle=vs.vehicle)
@@ -685,8 +685,8 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
                 if vs.control == Control.SERVICE:
                     # every loss of a vehicle the service may drive: a restart must know the outage
                     # began before it (lost_at_restart) and judge its first heartbeat against what
-                    # was heard before the loss (:meth:`VehicleControl._journal_lost`)
-                    self._journal_lost(vs, f"heartbeat lost for {now - heard:.1f} s")
+                    # was heard before the loss (:meth:`OwnChanges.journal_lost`)
+                    self.own_changes.journal_lost(vs, f"heartbeat lost for {now - heard:.1f} s")
                 vs.link, vs.configure_commands, vs.lost_heard = Link.LOST, 0, heard
                 self.counters["vehicle.heartbeat_lost"] += 1
                 self.reject("vehicle", f"vehicle {vs.vehicle} heartbeat lost for {now - heard:.1f} s: "

@@ -163,11 +163,11 @@ class Handover:
         vs.handed_back()   # (the operator's destination stands until the service's next target)
         vs.handback_at = now   # its first plan waits for its frames from before to be taken
         core.counters["vehicle.resumed"] += 1
-        core._count_blind_afresh(vs, reason)
+        core.own_changes.count_blind_afresh(vs, reason)
         if vs.link == Link.READY:
             vs.link = Link.CONFIGURING
         elif vs.link == Link.LOST:   # the service's again while its link is down: a restart must know
-            core._journal_lost(vs, "handed back while its heartbeat is lost")
+            core.own_changes.journal_lost(vs, "handed back while its heartbeat is lost")
         vs.last_command_wall, vs.configure_commands = -math.inf, 0
         if vs.link == Link.CONFIGURING:
             core._configure(vs, now)

@@ -17,6 +17,8 @@ from __future__ import annotations
 import logging
 from typing import TYPE_CHECKING, Any
 
+from robustloc.service.own_changes import link_fact
+
 if TYPE_CHECKING:
     from robustloc.service.vehicles import VehicleState
 
@@ -129,7 +131,7 @@ class RebootWatch:
         how = f"its clock went back from {newest:.3f} s to {t:.3f} s" if how is None else how
         # journaled (with the mission's stop it causes, in one transaction) before anything
         # changes: a restart keeps it out
-        fact = ("control", vs.vehicle, core._link_fact(vs, "rebooted", how))
+        fact = ("control", vs.vehicle, link_fact(vs, "rebooted", how))
         stops = core.mission in (Mission.RUNNING, Mission.PAUSED) and all(
             o is vs or o.phase == Phase.OUT for o in core.vehicles.values())
 

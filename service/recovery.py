@@ -294,7 +294,7 @@ class Recovery:
                     if Control.OPERATOR in (was, p["control"]):   # the state it is in is an operator's
                         vs.left_as, vs.own_change, vs.journaled_link, vs.left_heard = None, None, None, False
                         # a takeover is made on what was heard (its link was back) and a hand-back
-                        # while it is lost is followed by its own ``lost`` (VehicleControl._journal_lost)
+                        # while it is lost is followed by its own ``lost`` (OwnChanges.journal_lost)
                         vs.lost_at_restart = False
                     if p["control"] == Control.OPERATOR:
                         self._restore_takeover(vs, ev, samples.setdefault(str(vs.vehicle),
@@ -385,7 +385,7 @@ class Recovery:
                             vs.control_reason, vs.vehicle)
 
     def _restore_link(self, vs: VehicleState, p: dict[str, Any]) -> None:
-        """A journaled link fact of ``vs`` (:meth:`VehicleControl._link_fact`): ``ready`` (the
+        """A journaled link fact of ``vs`` (:func:`own_changes.link_fact`): ``ready`` (the
         service had it GUIDED and armed) and ``own-change`` (then sent it its own HOLD, RTL or
         disarm) are what its first heartbeat after this restart is judged against, as one
         after a lost link (:attr:`VehicleState.left_as`); ``lost``: its link was lost, and

@@ -73,8 +73,6 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from robustloc.bridges import autopilot
 from robustloc.bridges.autopilot import (
     GUIDED,
-    HOLD,
-    RTL,
     Arm,
     Attitude,
     CommandAck,
@@ -96,6 +94,7 @@ from robustloc.service.budgets import StepBudget
 from robustloc.service.failsafe_watch import FailsafeFacts, FailsafeWatch
 from robustloc.service.handover import Handover
 from robustloc.service.origins import OriginRequests, OriginWatch
+from robustloc.service.own_changes import OwnChanges, judged_against, link_fact, shows_uncommanded
 from robustloc.service.reboots import BOOT_SILENCE, TWO_CLOCKS_TIMES, RebootWatch, clock_restarted
 from robustloc.service.sources import SourceFilter
 from robustloc.service.states import Control, Link, Mission, Phase
@@ -536,6 +535,7 @@ class VehicleControl:
         self.step_budget = StepBudget(self)
         self.asks = VehicleAsks(self)
         self.handover = Handover(self)
+        self.own_changes = OwnChanges(self)
 
     def heard_at(self, vs: VehicleState) -> float | None:
         """Clock s the vehicle's autopilot's heartbeat last arrived: the transport's stamp
@@ -623,7 +623,15 @@ class VehicleControl:
                     self._release_held(vs, now)
             else:
                 self.reject("mavlink", f"vehicle {vehicle} ATTITUDE yaw {tm.yaw!r} out of range", publish=False)
-        elif isinstance(tm, GlobalOrigin):
+        elif tm is not None:
+            self._on_report(vs, tm, now, arrived)
+
+    def _on_report(self, vs: VehicleState, tm: Any, now: float, arrived: float) -> None:
+        """A message of the vehicle's autopilot, taken at ``now``, that arrived at ``arrived`` (clock
+        s), that is neither its heartbeat nor a telemetry sample: each to the part it tells (its
+        origin, a command's answer, its destination, a mission's item or ack, its clock's Unix
+        time, a failsafe parameter, its words)."""
+        if isinstance(tm, GlobalOrigin):
             self.origin_watch.on_origin(vs, tm, rebooted=vs.link == Link.REBOOTED)
         elif isinstance(tm, CommandAck):
             self._on_command_ack(vs, tm, now, arrived)
@@ -648,7 +656,7 @@ class VehicleControl:
             self.failsafe_watch.on_param_value(vs, tm)
             self._failsafe_heard(vs, now)
         elif isinstance(tm, StatusText):
-            log.debug("vehicle %d: %s", vehicle, tm.text)
+            log.debug("vehicle %d: %s", vs.vehicle, tm.text)
             vs.status_text = tm.text   # e.g. ArduPilot's "PreArm: ..." while it refuses to arm
             if self.failsafe_watch.on_status_text(vs, tm.text, arrived):
                 self._failsafe_heard(vs, now)
@@ -661,9 +669,10 @@ class VehicleControl:
 
     def _on_heartbeat(self, vs: VehicleState, hb: Heartbeat, now: float, arrived: float) -> None:
         """The autopilot's heartbeat, taken at ``now``, that arrived at ``arrived`` (clock s): what
-        it is judged against (:meth:`_judged_against`), whether it shows a change the service did
-        not make (:meth:`_uncommanded`), the link coming up (:meth:`_link_up`), whose change it was
-        (:meth:`Handover.judge_change`), then the link toward GUIDED and armed."""
+        it is judged against (:func:`own_changes.judged_against`), whether it shows a change the
+        service did not make (:func:`own_changes.shows_uncommanded`), the link coming up
+        (:meth:`_link_up`), whose change it was (:meth:`Handover.judge_change`), then the link
+        toward GUIDED and armed."""
         if vs.link == Link.LOST and vs.lost_heard is not None and arrived <= vs.lost_heard:
             # it arrived before the verdict and queued behind a backlog: not the link back, and
             # its mode is not taken either (the heartbeat that brings the link back is judged
@@ -673,7 +682,7 @@ class VehicleControl:
         silent = self._after_silence(vs, arrived)
         heard_before, vs.hb_wall, vs.hb_heard = vs.hb_heard, now, arrived
         self.origin_watch.heard(vs, now)
-        before, restored, sent_before, heard_only = self._judged_against(vs)
+        before, restored, sent_before, heard_only = judged_against(vs)
         vs.mode = hb.custom_mode
         vs.armed = hb.armed
         guided = vs.mode == GUIDED and vs.armed
@@ -682,7 +691,7 @@ class VehicleControl:
             # tell: the next GUIDED is judged by its mode change (the service's own or an
             # operator's), and Rover enters GUIDED with no destination to report
             vs.reports.stop_waiting()
-        uncommanded = self._uncommanded(vs, before, restored)
+        uncommanded = shows_uncommanded(vs, before, restored)
         if vs.link in (Link.WAITING, Link.LOST):
             self._link_up(vs, now, arrived, after_restart=restored or sent_before,
                           as_heard=heard_only and not uncommanded)
@@ -714,53 +723,6 @@ class VehicleControl:
             # maybe its boot (all of it silent, not a heartbeat lost beside its telemetry)
             self.telemetry_rates.after_silence(vs)
         return silent
-
-    @staticmethod
-    def _judged_against(vs: VehicleState) -> tuple[tuple[int, bool] | None, bool, bool, bool]:
-        """What a heartbeat of ``vs`` is judged against, before its mode is taken: (``before``,
-        the mode and arming it is compared with, None: nothing; ``restored``, that is what the
-        journal says the service left it in; ``sent_before``, the journal holds a target of the
-        service's with no such fact; ``heard_only``, the journal's is only what was heard before
-        its link was lost)."""
-        # the first heartbeat after a restart of ours is judged against what the journal says
-        # the service left the vehicle in, as one after a lost link against the last one heard
-        restored = vs.mode is None and vs.left_as is not None
-        # ... and one whose journal holds a target of the service's that stands with no fact of
-        # what it left the vehicle in (its target where it is, sent after a hand-back before it
-        # was ready): its reported destination is awaited as then (an operator's "fly to here"
-        # made while the service was down is seen before any target goes over it)
-        sent_before = vs.mode is None and not restored and bool(vs.reports.own)
-        before = vs.left_as if restored else None if vs.mode is None else (vs.mode, vs.armed)
-        heard_only, vs.left_heard = restored and vs.left_heard, False
-        return before, restored, sent_before, heard_only
-
-    @staticmethod
-    def _uncommanded(vs: VehicleState, before: tuple[int, bool] | None, restored: bool) -> bool:
-        """The heartbeat just taken (``vs.mode``, ``vs.armed``) shows a change from ``before`` that
-        the service did not make; the change of its own it shows is no longer expected."""
-        # the change the service commanded itself (a stop's HOLD, a hold for bearings): only
-        # the part it commanded (a HOLD is its own, a disarm with it is not)
-        own_mode, own_disarm = False, False
-        if vs.shows_own(vs.mode, vs.armed):
-            own_mode, own_disarm = vs.own_change[0] is not None, vs.own_change[1] is False
-            vs.own_change = None
-        if restored:   # a journaled change of its own that this heartbeat does not show never will
-            vs.own_change, vs.left_as = None, None
-        # while a mission runs the service only asks for GUIDED and for arming, and for the
-        # changes it expects in own_change (its on_complete action, a hold for want of
-        # bearings; the vehicle is then configured again): a change to another mode, or a
-        # disarm, is someone else's, also while it is still configuring the vehicle (a ground
-        # station taking a vehicle whose arming keeps failing); entering or leaving
-        # INITIALISING is the autopilot's own (re)boot, which its clock tells
-        # GUIDED is a change of the service's only if it asked for it (:meth:`_configure`): one
-        # into GUIDED from the service's own HOLD (a stop, a SIGTERM, a hold for want of
-        # bearings) or a pilot's mode is a ground station's "guided" and its "fly to here"
-        own_guided = vs.mode == GUIDED and vs.guided_asked
-        if vs.mode == GUIDED:
-            vs.guided_asked = False
-        return before is not None and autopilot.Mode.INITIALISING not in (before[0], vs.mode) and (
-            (vs.mode != before[0] and not own_guided and not own_mode) or (before[1] and not vs.armed
-                                                                            and not own_disarm))
 
     def _link_up(self, vs: VehicleState, now: float, arrived: float, after_restart: bool, as_heard: bool) -> None:
         """The first heartbeat of ``vs`` (waiting), or the one that brings its lost link back, or
@@ -822,12 +784,7 @@ class VehicleControl:
             return
         coarse = float32_problem(max(abs(x), abs(y)), self._tolerance())
         if coarse is not None:
-            if vs.position_refused is None:
-                self.reject("mavlink", f"vehicle {vehicle} LOCAL_POSITION_NED ({x:.6g}, {y:.6g}) m cannot be flown: "
-                                       f"{coarse}")
-            else:
-                self.counters["rejected.mavlink"] += 1
-            vs.position_refused = coarse   # health says so until a position is taken again
+            self._refuse_coarse(vs, x, y, coarse)
             return
         vs.position_refused = None
         if t < vs.newest_time:
@@ -859,20 +816,34 @@ class VehicleControl:
             if vs.link == Link.CONFIGURING:
                 self._configure(vs, now)
         if not vs.registered:
-            # the start pose is the first position and the vehicle's heading: a body-frame
-            # bearing at it is turned by the heading, so it waits for the vehicle's ATTITUDE
-            # (LOCAL_POSITION_NED often comes first), at most ATTITUDE_GRACE s of its clock (or
-            # ATTITUDE_WALL_GRACE s of the service's: ServiceCore.tick); a world-frame bearing does
-            # not wait (BearingIntake._admit)
-            if vs.first_position is None:
-                vs.first_position, vs.first_position_wall = (t, x, y), now
-            if vs.attitude_seen or any(b.frame == "world" for b, _unix in vs.early):
-                self._register_and_release(vs, now)
-            elif t - vs.first_position[0] >= ATTITUDE_GRACE:
-                self._register_without_heading(vs, now)
+            self._before_registered(vs, t, x, y, now)
         self._check_arrival(vs, now)
         self._retry_withheld(vs, now)
         self._release_held(vs, now)
+
+    def _refuse_coarse(self, vs: VehicleState, x: float, y: float, coarse: str) -> None:
+        """A LOCAL_POSITION_NED at (``x``, ``y``) m that float32 cannot carry to the arrival
+        tolerance (``coarse``: why): refused, named once, then only counted until one is taken."""
+        if vs.position_refused is None:
+            self.reject("mavlink", f"vehicle {vs.vehicle} LOCAL_POSITION_NED ({x:.6g}, {y:.6g}) m cannot be flown: "
+                                   f"{coarse}")
+        else:
+            self.counters["rejected.mavlink"] += 1
+        vs.position_refused = coarse   # health says so until a position is taken again
+
+    def _before_registered(self, vs: VehicleState, t: float, x: float, y: float, now: float) -> None:
+        """A telemetry sample (``t`` s, ``x``, ``y`` m) of a vehicle whose start pose is not
+        registered yet. The start pose is the first position and the vehicle's heading: a
+        body-frame bearing at it is turned by the heading, so it waits for the vehicle's ATTITUDE
+        (LOCAL_POSITION_NED often comes first), at most ATTITUDE_GRACE s of its clock (or
+        ATTITUDE_WALL_GRACE s of the service's: ServiceCore.tick); a world-frame bearing does not
+        wait (BearingIntake._admit)."""
+        if vs.first_position is None:
+            vs.first_position, vs.first_position_wall = (t, x, y), now
+        if vs.attitude_seen or any(b.frame == "world" for b, _unix in vs.early):
+            self._register_and_release(vs, now)
+        elif t - vs.first_position[0] >= ATTITUDE_GRACE:
+            self._register_without_heading(vs, now)
 
     def _check_arrival(self, vs: VehicleState, now: float) -> None:
         """A moving vehicle whose newest telemetry sample is within ``arrival_tolerance`` of its
@@ -919,7 +890,7 @@ class VehicleControl:
             self.counters["vehicle.own_change_unseen"] += 1
         if vs.mode == GUIDED and vs.armed and vs.control == Control.SERVICE:
             if vs.journaled_link != "ready":   # a restart judges the vehicle against it (left_as)
-                self.journal.append("control", self._link_fact(vs, "ready", "GUIDED and armed"), vehicle=vs.vehicle)
+                self.journal.append("control", link_fact(vs, "ready", "GUIDED and armed"), vehicle=vs.vehicle)
                 vs.journaled_link, vs.lost_at_restart = "ready", False
             vs.link, vs.ready_wall, vs.commanded = Link.READY, now, True
             vs.configure_commands = 0
@@ -1016,95 +987,7 @@ class VehicleControl:
         self.mission, self.mission_reason = state, reason
         log.info("mission %s: %s", state, reason)
         if ending:
-            self._end_of_mission(reason)
-
-    def _end_of_mission(self, reason: str) -> None:
-        """The ``on_complete`` action to each vehicle the service controls and can reach."""
-        action = self.config.on_complete
-        cmd = {"hold": SetMode(HOLD), "disarm": Arm(False), "rtl": SetMode(RTL)}.get(action)
-        if cmd is None:
-            return
-        # not one whose change awaits its clock's judgement (a reboot or an operator's: neither
-        # is the service's to act on), nor its words (its failsafe's or a human's)
-        held = [vs for vs in self.vehicles.values()
-                if vs.control == Control.SERVICE and vs.commanded and vs.link in (Link.READY, Link.CONFIGURING)
-                and vs.boot_like is None and vs.failsafe.wait is None]
-        why = f"on_complete {action}: {reason}"
-        if held:   # one transaction for them all, before any is sent
-            self.journal.append_many([("control", vs.vehicle, self._own_fact(vs, cmd, why)) for vs in held])
-        for vs in held:
-            self.counters[f"command.on_complete_{action}"] += 1
-            log.info("vehicle %d: %s (%s)", vs.vehicle, action, reason)
-            self._command_own(vs, cmd, self.clock(), why=None)
-        self.out.commands_sent()
-
-    def _link_fact(self, vs: VehicleState, link: str, reason: str, **extra: Any) -> dict[str, Any]:
-        """The ``control`` journal event of a link fact of ``vs`` (``link``: ready, own-change,
-        lost, rebooted) that a restart needs (:meth:`Recovery._restore_link`). Changes nothing: the
-        caller notes it as the last one journaled (:attr:`VehicleState.journaled_link`) once
-        its row is written."""
-        return {"vehicle": vs.vehicle, "control": vs.control, "link": link, "reason": reason, **extra}
-
-    def _journal_lost(self, vs: VehicleState, reason: str) -> None:
-        """Journal the loss of the link of ``vs``, a vehicle the service may drive (``reason``):
-        a restart before a ``ready`` knows the outage began before it
-        (:attr:`VehicleState.lost_at_restart`) and, when the journal shows nothing the service
-        left it in since the last change of control (a vehicle handed back, or first heard, and
-        not yet GUIDED and armed), judges its first heartbeat against the mode and arming last
-        heard before the loss (``heard``), as the live service judges the heartbeat that brings
-        the link back (:meth:`Recovery._restore_link`)."""
-        extra = {} if vs.mode is None else {"heard": [int(vs.mode), bool(vs.armed)]}
-        self.journal.append("control", self._link_fact(vs, "lost", reason, **extra), vehicle=vs.vehicle)
-        vs.journaled_link = "lost"
-
-    def _own_fact(self, vs: VehicleState, cmd: SetMode | Arm, reason: str) -> dict[str, Any]:
-        """The journal event of a mode change or disarm of the service's own, sent to ``vs``."""
-        return self._link_fact(vs, "own-change", reason, mode=cmd.mode if isinstance(cmd, SetMode) else None,
-                               armed=cmd.arm if isinstance(cmd, Arm) else None)
-
-    def _command_own(self, vs: VehicleState, cmd: SetMode | Arm, now: float, why: str | None = "") -> None:
-        """Send ``vs`` a mode change or a disarm of the service's own (HOLD, RTL, disarm) and
-        expect it: the heartbeat that shows it is no operator's, and a heartbeat from before
-        it does not make the vehicle ready (:meth:`_configure`); a resumed mission
-        configures the vehicle again. Journaled first with the reason ``why`` (None: the
-        caller has journaled it), so that a restart expects it too."""
-        if why is not None:
-            self.journal.append("control", self._own_fact(vs, cmd, why), vehicle=vs.vehicle)
-        vs.journaled_link = "own-change"
-        vs.own_change = (cmd.mode, None, now) if isinstance(cmd, SetMode) else (None, cmd.arm, now)
-        vs.guided_asked = False   # its own HOLD (or disarm) supersedes a GUIDED it asked for
-        self._send_command(vs, cmd)
-        vs.link = Link.CONFIGURING
-
-    def _hold_for_bearings(self, vs: VehicleState, now: float) -> None:
-        """``vs`` moved ``max_moves_without_bearing`` times in a row without a new bearing
-        of its own (a dead or unreachable sensor): no further move; HOLD where it is (the
-        on_complete hold), health degraded, until a bearing of its own comes or a resume."""
-        n = vs.blind_moves
-        hold = SetMode(HOLD)
-        self.journal.append("control", self._own_fact(vs, hold, f"no bearings: held after {n} moves without one"),
-                            vehicle=vs.vehicle)
-        vs.phase, vs.target, vs.arrival_time = Phase.NO_BEARINGS, None, None
-        self.counters["vehicle.held_no_bearings"] += 1
-        self.reject("mission", f"vehicle {vs.vehicle}: no bearings ({n} moves without a new bearing of its "
-                               "own): held (HOLD) until one comes")
-        self._command_own(vs, hold, now, why=None)
-        self.out.commands_sent()
-
-    def _count_blind_afresh(self, vs: VehicleState, why: str) -> None:
-        """After a control event handing it to the service (journaled: a restore counts the
-        same): its moves without a bearing count from 0, and one held for want of bearings
-        may move again."""
-        vs.blind_moves = 0
-        if vs.phase == Phase.NO_BEARINGS:
-            self._unhold(vs, why, "vehicle.unheld_by_resume")
-
-    def _unhold(self, vs: VehicleState, why: str, counter: str = "vehicle.bearings_back") -> None:
-        """A vehicle held for want of bearings may move again (``why``; counted under
-        ``counter``): configured to GUIDED at the next tick, then planned."""
-        vs.phase, vs.last_command_wall, vs.configure_commands = Phase.IDLE, -math.inf, 0
-        self.counters[counter] += 1
-        log.info("vehicle %d: %s: moving again", vs.vehicle, why)
+            self.own_changes.end_of_mission(reason)
 
     def shutdown(self) -> None:
         """The service is stopping (SIGTERM, Ctrl-C): a running mission's vehicles get the
@@ -1115,7 +998,7 @@ class VehicleControl:
         if self.config.rounds and self._staged:
             self.flush(self.clock(), force=True)
         if self.mission in (Mission.RUNNING, Mission.PAUSED):
-            self._end_of_mission("service shutting down")
+            self.own_changes.end_of_mission("service shutting down")
         if self._suppressed:       # the coalesced refusals' counts, before the outputs close
             self.publish_diagnostics()
         self.say_gate_restarts(self.clock(), force=True)   # the restarts held back, if any

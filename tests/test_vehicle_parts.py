@@ -20,6 +20,16 @@ test_failsafe_station.py drive the same parts through a real core and the SITL.
 - OriginWatch: asked ``command_retry`` s after its first heartbeat, ORIGIN_REQUESTS times;
   its ack is told from a station's; the first origin is the world frame's, journaled before
   it is taken, a far one is counted and the frame kept.
+- RebootWatch: samples behind the newest are a reboot only when REBOOT_SAMPLES of them keep
+  coming for REBOOT_CONFIRM s (then the vehicle is out, journaled first); a live sample whose
+  clock lags the vehicle's carried-on clock by REBOOT_LAG s is a restarted clock.
+- Handover: the service watches a vehicle while the mission runs, is paused or stopped, and
+  commands it only while it runs or is paused; a takeover is journaled and counted once.
+- StepBudget: a budget lowered to the steps done (a staged step's bearing counted) makes the
+  vehicles at it done, and completes the mission only when none is left to drive.
+- VehicleAsks, OwnChanges: a request goes only to the service's vehicle on a live link whose
+  clock went on (a failsafe read also while its words are awaited); a heartbeat showing the
+  service's own HOLD, or a GUIDED it asked for, is no change of someone else's.
 """
 
 from __future__ import annotations
@@ -40,6 +50,12 @@ from robustloc.service.sources import SourceFilter
 from robustloc.service.target_reports import TARGET_REPORT_M, DestinationWatch, TargetReports
 from robustloc.service.telemetry_rates import (
     RATE_REQUESTS, RATE_SAMPLES, TelemetryRates, median_gap, newest_of, rates_afresh, sent_every)
+from robustloc.service.asks import VehicleAsks
+from robustloc.service.budgets import StepBudget
+from robustloc.service.handover import Handover
+from robustloc.service.own_changes import shows_uncommanded
+from robustloc.service.reboots import REBOOT_CONFIRM, REBOOT_LAG, REBOOT_SAMPLES, RebootWatch, clock_restarted
+from robustloc.service.states import Control, Link, Mission, Phase
 from robustloc.service.vehicles import VehicleState
 
 POS, ATT = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE
@@ -347,3 +363,118 @@ def test_only_its_autopilots_messages_are_taken():
     assert vs.not_rover.startswith("autopilot 12") and owner.counters["mavlink.not_rover"] == 2
     assert len(owner.refused) == 3   # its reason named once
     assert source.takes(vs, _heartbeat()) and vs.not_rover is None
+
+
+class Fleet(Owner):
+    """An owner with vehicles and a mission: what RebootWatch, Handover and StepBudget use besides."""
+
+    def __init__(self, *vehicles: VehicleState, mission: Mission = Mission.RUNNING, **config) -> None:
+        super().__init__(**config)
+        self.vehicles = {vs.vehicle: vs for vs in vehicles}
+        self.mission, self.missions, self._staged = mission, [], []
+        self.journal.append_many = lambda events: self.journaled.extend((k, ev) for k, _v, ev in events)
+        self.step_budget = SimpleNamespace(check_completion=lambda: self.missions.append("check"))
+
+    def _set_mission(self, state: Mission, reason: str, also=None, then=None) -> None:
+        self.journal.append_many(list(also or []))
+        if then is not None:
+            then()
+        self.mission = state
+        self.missions.append((state, reason))
+
+
+def _at(vs: VehicleState, t: float, arrived: float) -> VehicleState:
+    vs.telemetry.append((t, 0.0, 0.0))
+    vs.newest_arrived = arrived
+    return vs
+
+
+def test_samples_behind_the_newest_are_a_reboot_only_when_they_keep_coming():
+    """Fewer than REBOOT_SAMPLES, or for less than REBOOT_CONFIRM s of their arrivals, they are
+    a reordered or re-delivered burst; then the vehicle is out, the one left stops the mission."""
+    few, quick = _at(VehicleState(3, link=Link.READY), 50.0, 100.0), _at(VehicleState(4, link=Link.READY), 50.0, 100.0)
+    watch = RebootWatch(Fleet(few, quick))
+    for k in range(REBOOT_SAMPLES - 1):   # one too few, over more than REBOOT_CONFIRM s
+        watch.clock_back(few, 0.1 * k, 100.0, 100.0 + 2 * REBOOT_CONFIRM * k)
+    for k in range(REBOOT_SAMPLES + 3):   # more than enough, all within REBOOT_CONFIRM s
+        watch.clock_back(quick, 0.1 * k, 100.0, 100.0 + 0.9 * REBOOT_CONFIRM * k / (REBOOT_SAMPLES + 2))
+    assert few.link == quick.link == Link.READY and few.back_count == REBOOT_SAMPLES - 1
+    vs, other = _at(VehicleState(1, link=Link.READY), 50.0, 100.0), VehicleState(2, phase=Phase.OUT)
+    owner = Fleet(vs, other)
+    watch = RebootWatch(owner)
+    for k in range(REBOOT_SAMPLES):   # REBOOT_SAMPLES over REBOOT_CONFIRM s: the last one confirms it
+        assert vs.link == Link.READY and not owner.journaled
+        watch.clock_back(vs, 0.1 * k, 100.0, 100.0 + REBOOT_CONFIRM * k / (REBOOT_SAMPLES - 1))
+    assert vs.link == Link.REBOOTED and vs.phase == Phase.OUT and owner.counters["vehicle.rebooted"] == 1
+    assert [ev["link"] for kind, ev in owner.journaled if kind == "control"] == ["rebooted"]
+    assert owner.missions == [(Mission.STOPPED, "every vehicle rebooted")]
+
+
+def test_a_live_sample_lagging_the_carried_on_clock_is_a_restarted_clock():
+    vs = _at(VehicleState(1), 10.0, 100.0)
+    assert not clock_restarted(vs, 0.5, 100.5)   # nothing behind it, nor a boot-like change: not judged
+    vs.back_since = 100.2
+    assert clock_restarted(vs, 10.5 - REBOOT_LAG, 100.5)
+    assert not clock_restarted(vs, 10.5 - REBOOT_LAG + 0.01, 100.5)   # within a live stream's delay
+    vs.catching_up = True   # an outage's frames come late: not judged so
+    assert not clock_restarted(vs, 0.5, 100.5)
+
+
+@pytest.mark.parametrize("mission, watching, commanding", [
+    (Mission.IDLE, False, False), (Mission.RUNNING, True, True), (Mission.PAUSED, True, True),
+    (Mission.STOPPED, True, False), (Mission.COMPLETED, False, False)])
+def test_the_service_watches_and_commands_its_vehicle_by_the_mission(mission, watching, commanding):
+    vs = VehicleState(1, link=Link.READY)
+    handover = Handover(Fleet(vs, mission=mission))
+    assert (handover.watching(vs), handover.commanding(vs)) == (watching, commanding)
+    vs.control = Control.OPERATOR
+    assert not handover.watching(vs) and not handover.commanding(vs)
+
+
+def test_a_takeover_is_journaled_and_counted_once_and_a_station_s_drops_the_ready_link():
+    vs = _at(VehicleState(1, link=Link.READY, mode=GUIDED, armed=True), 7.0, 100.0)
+    owner = Fleet(vs)
+    handover = Handover(owner)
+    handover.by_station(vs, "system 255 sent it DO_SET_MODE")
+    handover.take(vs, "again")
+    assert vs.control == Control.OPERATOR and vs.operator_since == 7.0 and vs.link == Link.CONFIGURING
+    assert [(kind, ev["control"], ev["since"]) for kind, ev in owner.journaled] == [("control", Control.OPERATOR, 7.0)]
+    assert owner.counters["vehicle.paused_by_operator"] == 1 and owner.refused[0][0] == "vehicle"
+
+
+def test_a_lowered_budget_completes_the_mission_only_with_no_vehicle_left_to_drive():
+    one, two = VehicleState(1, steps=3), VehicleState(2, steps=1)
+    owner = Fleet(one, two)
+    budget = StepBudget(owner)
+    assert budget.over(2) == ([one], None)   # vehicle 2 still drives
+    owner._staged = [("bearing", 2, {"completes_step": True})]   # its step's bearing: counted
+    assert budget.staged_steps() == {2}
+    over, done = budget.over(2)
+    assert over == [one, two] and done == ("step budget lowered to 2 steps per vehicle, below the steps done "
+                                           "(vehicle 1: 3, vehicle 2: 2)")
+    owner.mission = Mission.COMPLETED
+    assert budget.over(2) == ([], None)   # over: nothing to lower
+
+
+def test_requests_go_only_to_the_services_vehicle_on_a_live_link_whose_clock_went_on():
+    vs = VehicleState(1, link=Link.READY)
+    assert VehicleAsks.may_ask(vs)
+    vs.clock_checked = False
+    assert not VehicleAsks.may_ask(vs) and VehicleAsks.may_ask(vs, failsafe_read=True)
+    vs.clock_checked, vs.failsafe.wait = True, ("its words", 10.0)
+    assert not VehicleAsks.may_ask(vs) and VehicleAsks.may_ask(vs, failsafe_read=True)
+    for link, control in ((Link.LOST, Control.SERVICE), (Link.REBOOTED, Control.SERVICE),
+                          (Link.READY, Control.OPERATOR)):
+        assert not VehicleAsks.may_ask(VehicleState(1, link=link, control=control), failsafe_read=True)
+
+
+def test_a_heartbeat_showing_the_services_own_change_is_no_one_elses():
+    vs = VehicleState(1, mode=HOLD, armed=True, own_change=(HOLD, None, 5.0))
+    assert not shows_uncommanded(vs, (GUIDED, True), restored=False) and vs.own_change is None
+    vs.mode = 0   # MANUAL: no change of the service's
+    assert shows_uncommanded(vs, (GUIDED, True), restored=False)
+    vs.mode, vs.guided_asked = GUIDED, True   # the GUIDED it asked for
+    assert not shows_uncommanded(vs, (HOLD, True), restored=False) and not vs.guided_asked
+    assert shows_uncommanded(vs, (HOLD, True), restored=False)   # one it did not ask for: a station's
+    assert not shows_uncommanded(vs, None, restored=False)   # first heard: nothing to judge against
+
