@@ -56,6 +56,9 @@ resume; refused when every vehicle rebooted); -> completed (terminal). Every
 mission transition is journaled with its cause (:meth:`VehicleControl._set_mission`);
 on completed and stopped, and on shutdown while running, each vehicle the service
 controls gets the ``on_complete`` action (hold, disarm, rtl or none).
+
+The states are :mod:`robustloc.service.states`; the parts of :class:`VehicleControl` beside
+the state machines are each a module of its own, named in the class's docstring.
 """
 
 from __future__ import annotations
@@ -522,7 +525,14 @@ class VehicleControl:
     :attr:`failsafe_watch` (:class:`~robustloc.service.failsafe_watch.FailsafeWatch`),
     :attr:`destination_watch` (:class:`~robustloc.service.target_reports.DestinationWatch`),
     :attr:`origin_watch` (:class:`~robustloc.service.origins.OriginWatch`),
-    :attr:`source_filter` (:class:`~robustloc.service.sources.SourceFilter`)."""
+    :attr:`source_filter` (:class:`~robustloc.service.sources.SourceFilter`),
+    :attr:`reboot_watch` (:class:`~robustloc.service.reboots.RebootWatch`),
+    :attr:`step_budget` (:class:`~robustloc.service.budgets.StepBudget`),
+    :attr:`asks` (:class:`~robustloc.service.asks.VehicleAsks`),
+    :attr:`handover` (:class:`~robustloc.service.handover.Handover`),
+    :attr:`own_changes` (:class:`~robustloc.service.own_changes.OwnChanges`). What stays here
+    is the state machines themselves: a message's dispatch, a heartbeat's steps, a telemetry
+    sample, configuring a vehicle (GUIDED, armed), its targets and the mission's transitions."""
 
     def _start_vehicle_control(self) -> None:
         """Make the parts (before anything is restored or handled)."""
