@@ -8,6 +8,7 @@ below rather than inventing new roots.
 from __future__ import annotations
 
 import datetime
+import math
 
 
 class RobustlocError(Exception):
@@ -116,3 +117,31 @@ def refused_text(value: object, expected: type | tuple[type, ...], json: bool = 
     not (a wrong type: "got the number 1"); a boolean is never of a numeric type here."""
     numeric = isinstance(value, bool) and not (isinstance(expected, type) and issubclass(expected, bool))
     return shown(value) if isinstance(value, expected) and not numeric else kind_text(value, json)
+
+
+def unique_names(pairs: list[tuple[str, object]]) -> dict[str, object]:
+    """A JSON object's ``object_pairs_hook`` (``json.JSONDecoder(object_pairs_hook=...)``):
+    the object as a dict, InputError when a name repeats (``{"azimuth": 0.3, "azimuth":
+    2.0}``): which of two values is meant is the sender's to say, not the last one's to win.
+    The requests on the queryables and the messages of robustloc.bridges.messages are decoded
+    with it."""
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        seen: set[str] = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise InputError(f"key {shown(dup)} appears more than once")
+    return obj
+
+
+def float_as_written(text: str) -> float:
+    """A JSON number literal as a float (``json.JSONDecoder(parse_float=...)``), InputError
+    when the float is not the number written: past a float's range (``1e400``, read as inf)
+    or not zero below it (``1e-400``, read as 0, which for ``step`` or ``covariance_budget``
+    means another thing: the scenario's step, no budget). The requests on the queryables and
+    ``robustloc client config set`` read their numbers with it."""
+    value = float(text)
+    if math.isinf(value):
+        raise InputError(f"number {shown(text)} is beyond a float's range")
+    if value == 0.0 and any(c in "123456789" for c in text.lower().partition("e")[0]):
+        raise InputError(f"number {shown(text)} is below a float's range (it would be read as 0)")
+    return value

@@ -5,6 +5,7 @@ UDP) sending the SITL rover somewhere else, and Zenoh gets with odd selectors an
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import threading
@@ -595,6 +596,91 @@ def test_a_bearing_with_a_field_of_the_wrong_type_is_refused_naming_it_as_the_lo
             reasons = [r.reason for r in list(svc.core.rejections)]
             assert "undecodable: bearing: field 'time' must be a number, got the string '1.5'" in reasons, reasons
             assert [e.payload["seq"] for e in svc.journal.events(("bearing",))] == [1]
+            link.close()
+    finally:
+        pair.b.close()
+        pair.a.close()
+
+
+def test_hostile_json_bearings_are_refused_each_with_its_reason_and_never_journaled(tmp_path):
+    """A client bug's bearings over real Zenoh, each otherwise valid: a name given twice
+    (``"azimuth"``, each value valid: which is meant?), a BOM, invalid UTF-8 in a string,
+    NaN, 1e400, a 2**70 vehicle, ``-0`` as the vehicle, 10 000 levels of nesting in an unknown
+    field, an empty payload, an optional field given as null. Each is refused, counted once
+    under rejected.bearing, its reason one line on diagnostics naming what is wrong, and
+    nothing of it is journaled; the valid bearing sent after them is used."""
+    good = json.loads(Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world", sigma=0.1, seq=1).to_bytes())
+    text = json.dumps(good)
+    hostile = {
+        text[:-1] + ', "azimuth": 2.0}': "undecodable: bearing: payload key 'azimuth' appears more than once",
+        text[:-1] + ', "vehicle": 1}': "undecodable: bearing: payload key 'vehicle' appears more than once",
+        "\ufeff" + text: "undecodable: bearing: payload is not JSON",
+        text.replace('"world"', '"wor\udcffld"'): "undecodable: bearing: payload is not UTF-8",
+        text.replace('"azimuth": 0.5', '"azimuth": NaN'): "non-finite number NaN",
+        text.replace('"sigma": 0.1', '"sigma": 1e400'): "undecodable: bearing: field 'sigma'",
+        text.replace('"vehicle": 1', f'"vehicle": {2**70}'): "undecodable: bearing: field 'vehicle'",
+        text.replace('"vehicle": 1', '"vehicle": -0'): "vehicle 0 published on vehicle 1's key",
+        text[:-1] + ', "x": ' + "[" * 10_000 + "]" * 10_000 + "}": "undecodable: bearing: payload is nested too deeply",
+        "": "undecodable: bearing: payload is not JSON",
+        text.replace('"clock": "boot"', '"clock": null'): "field 'clock' must be one of ('boot', 'unix'), got null",
+    }
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0)
+    diagnostics: list[dict] = []
+    sub = pair.b.declare_subscriber(keys.diagnostics("robustloc"),
+                                    lambda s: diagnostics.append(json.loads(s.payload.to_bytes())))
+    try:
+        with Service(config, session=pair.a) as svc:
+            link = registered_vehicle(pair.b, svc)
+            for payload in hostile:
+                pair.b.put(keys.bearing("robustloc", 1), payload.encode("utf-8", "surrogateescape"))
+            pair.b.put(keys.bearing("robustloc", 1), text.encode())
+            state_key = keys.service_queryable("robustloc", "state")
+            assert wait_until(lambda: query_json(pair.b, state_key)["counters"].get("bearing.accepted") == 1, 20)
+            assert query_json(pair.b, state_key)["counters"].get("rejected.bearing") == len(hostile)
+            assert [(e.payload["seq"], e.payload["azimuth"]) for e in svc.journal.events(("bearing",))] == [(1, 0.5)]
+            # diagnostics carries each reason, one line each (a burst is coalesced: the newest 50)
+            assert wait_until(lambda: diagnostics and diagnostics[-1]["counters"].get("rejected.bearing") == len(hostile),
+                              10)
+            reasons = [r["reason"] for r in diagnostics[-1]["last_rejections"] if r["key"] == "bearing"]
+            assert len(reasons) == len(hostile), reasons
+            for reason, expected in zip(reasons, hostile.values()):
+                assert expected in reason and "\n" not in reason, (expected, reason)
+            link.close()
+    finally:
+        sub.undeclare()
+        pair.b.close()
+        pair.a.close()
+
+
+def test_a_sensor_with_a_long_name_is_refused_with_the_reason_whole(tmp_path):
+    """A client bug names its sensor with 2 000 characters (its config dumped into the
+    field) and re-uses a bearing's (sensor, seq, time) with another azimuth, then sends a
+    bearing still ahead of the telemetry after its wait: each refusal, on diagnostics and in
+    health's bearings_refused, names the sensor short and keeps what is wrong ("conflict",
+    "ahead of its telemetry") within the reason's length, instead of 400 characters of name."""
+    name = "cfg{" + "x" * 2000 + "}"
+    first = Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world", sigma=0.1, sensor=name, seq=1)
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False, max_steps=0)
+    try:
+        with Service(config, session=pair.a) as svc:
+            link = registered_vehicle(pair.b, svc)
+            key, health_key = keys.bearing("robustloc", 1), keys.service_queryable("robustloc", "health")
+            pair.b.put(key, first.to_bytes())
+            pair.b.put(key, dataclasses.replace(first, azimuth=0.7).to_bytes())   # its key, another value
+            assert wait_until(lambda: svc.core.counters["bearing.conflict"] == 1, 20)
+            pair.b.put(key, dataclasses.replace(first, time=4.0, seq=2).to_bytes())   # 2 s ahead, after its wait too
+            assert wait_until(lambda: svc.core.counters["bearing.ahead_of_telemetry"] == 1, 20)
+            reasons = [r.reason for r in list(svc.core.rejections) if r.key == "bearing"]
+            assert len(reasons) == 2, reasons
+            assert "conflict, refused" in reasons[0] and "ahead of its telemetry" in reasons[1], reasons
+            for reason in reasons:
+                assert reason.startswith("vehicle 1 'cfg{xxx") and "(2007 characters)" in reason, reason
+                assert len(reason) < 300 and "... (" not in reason.partition("(2007 characters)")[2], reason
+            refused = query_json(pair.b, health_key)["bearings_refused"]["1"]
+            assert refused["since_accepted"] == 2 and refused["last"] == reasons[1], refused
+            assert [e.payload["azimuth"] for e in svc.journal.events(("bearing",))] == [0.5]
             link.close()
     finally:
         pair.b.close()
