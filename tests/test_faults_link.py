@@ -354,6 +354,9 @@ def test_an_operators_manual_then_guided_while_the_link_is_cut_stands_when_it_is
             rig.proxy.cut()
             assert wait_until(lambda: vs.link == "lost", 25)
             station_command(station, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
+            # its MANUAL heartbeat out before the GUIDED (a human's two modes seconds apart; two
+            # handled together show in one heartbeat, as Rover's: tests/test_station_ways.py)
+            assert wait_until(lambda: rig.sitl.state().mode == MANUAL and not rig.sitl.rover.heartbeat_pushed, 5)
             # GUIDED again, until the rover is in it (a retried MANUAL's late ack may pass for it)
             assert wait_until(lambda: (station_command(station, mavlink2.MAV_CMD_DO_SET_MODE,
                                                        mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED),
