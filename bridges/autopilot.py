@@ -215,8 +215,11 @@ def mode_name(mode: int | None) -> str:
 
 
 def command_name(command: int) -> str:
-    """A MAV_CMD for a person: "MAV_CMD_DO_REPOSITION (192)", "command 9999" for an unknown one."""
+    """A MAV_CMD for a person: "MAV_CMD_DO_REPOSITION (192)", "command 9999" for an unknown one;
+    an ack's :data:`SET_MODE_ACK` is "SET_MODE (11)"."""
     entry = M.enums.get("MAV_CMD", {}).get(command)
+    if entry is None and command == SET_MODE_ACK:
+        return f"SET_MODE ({command})"
     return f"{entry.name} ({command})" if entry is not None else f"command {command}"
 
 
@@ -257,6 +260,14 @@ TAKEOVER_COMMANDS = frozenset((
     M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_DO_SET_MODE,
     M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_DO_PAUSE_CONTINUE, M.MAV_CMD_DO_SET_REVERSE, M.MAV_CMD_MISSION_START,
     M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_CMD_COMPONENT_ARM_DISARM))
+
+#: the command a COMMAND_ACK of a SET_MODE *message* names: the message's id, 11, no MAV_CMD
+#: (ArduPilot's ``GCS_MAVLINK::handle_set_mode`` acks it so)
+SET_MODE_ACK = M.MAVLINK_MSG_ID_SET_MODE
+
+#: a COMMAND_ACK's command that, accepted for another ground station, means a human took the
+#: vehicle over: a takeover command, or a SET_MODE message (Mission Planner's mode buttons)
+TAKEOVER_ACKS = TAKEOVER_COMMANDS | {SET_MODE_ACK}
 
 
 #: messages by which a ground station drives a vehicle itself: a position, a mode (RC

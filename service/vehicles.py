@@ -86,7 +86,7 @@ from robustloc.bridges.autopilot import (
     MissionRequest,
     ReportedTarget,
     SetMode,
-    TAKEOVER_COMMANDS,
+    TAKEOVER_ACKS,
     StatusText,
     SystemTime,
 )
@@ -573,7 +573,7 @@ class VehicleControl:
         if ack.for_other_than(self.config.system_id):
             # another ground station's command, answered on a link the service hears
             self.counters["mavlink.ack_for_other"] += 1
-            if ack.accepted and ack.command in TAKEOVER_COMMANDS:
+            if ack.accepted and ack.command in TAKEOVER_ACKS:
                 vs.station_heard = (ack.target_system, arrived)
                 self.handover.by_station(vs, f"system {ack.target_system} commanded it "
                                            f"({autopilot.command_name(ack.command)}, accepted)")

@@ -63,3 +63,42 @@ def test_impostor_heartbeats_and_a_flood_on_the_vehicles_key_change_nothing_and_
     finally:
         pair.b.close()
         pair.a.close()
+
+
+def test_the_vehicles_accepted_set_mode_to_another_station_is_a_takeover(tmp_path):
+    """Behind MAVProxy (which forwards every frame its master sends) the service hears the
+    vehicle's answers to another station. A SET_MODE *message* (Mission Planner's mode
+    buttons) is acked as COMMAND_ACK command 11, its message id: accepted for system 255, the
+    human took the vehicle, as with DO_SET_MODE, even when no heartbeat ever shows another
+    mode (GUIDED again, or a flip the heartbeat missed). A refused one, or one for the
+    service's own system, changes nothing."""
+    pair = open_zenoh_pair()
+    config = ServiceConfig(vehicles=(1,), max_steps=400, candidates=36, journal=str(tmp_path / "j.db"))
+    sitl = SitlVehicle(PRESETS["paper-2016"], SitlConfig(vehicle=1, seed=4, lockstep=False), session=pair.b)
+    try:
+        with Service(config, session=pair.a) as svc, sitl:
+            vs, c = svc.core.vehicles[1], svc.core.counters
+            assert wait_until(lambda: vs.steps >= 3, 30), "the mission did not start"
+            peer = zenoh.open(zenoh_config(connect=(pair.endpoint,)))
+            try:
+                assert wait_until(lambda: list(peer.info.peers_zid()), 10)
+                pub = peer.declare_publisher(keys.mavlink_out("robustloc", 1),
+                                             congestion_control=zenoh.CongestionControl.BLOCK)
+                vehicle = M.MAVLink(None, srcSystem=1, srcComponent=1)   # the autopilot's ids, as forwarded
+
+                def ack(result: int, station: int) -> bytes:
+                    return bytes(vehicle.command_ack_encode(M.MAVLINK_MSG_ID_SET_MODE, result, 0, 0, station,
+                                                            190).pack(vehicle))
+                others = c["mavlink.ack_for_other"]
+                pub.put(ack(M.MAV_RESULT_DENIED, 255))
+                assert wait_until(lambda: c["mavlink.ack_for_other"] >= others + 1, 20)
+                assert vs.control == "service", vs.control_reason   # refused: the vehicle's own business
+                pub.put(ack(M.MAV_RESULT_ACCEPTED, 255))
+                assert wait_until(lambda: vs.control == "paused-by-operator", 20), (vs.control, dict(c))
+                assert "system 255 commanded it (SET_MODE (11), accepted)" in vs.control_reason, vs.control_reason
+                pub.undeclare()
+            finally:
+                peer.close()
+    finally:
+        pair.b.close()
+        pair.a.close()
