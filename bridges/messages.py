@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from robustloc.errors import InputError, WireError, kind_text, refused_text, shown, unique_names
+from robustloc.errors import InputError, WireError, kind_text, number_as_float, refused_text, shown, unique_names
 
 SCHEMA_VERSION = 1
 
@@ -71,7 +71,10 @@ def _require(obj: Mapping[str, Any], kind: str, name: str) -> Any:
 def _float(value: Any, kind: str, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise _fail(kind, name, f"must be a number, got {_kind(value)}")
-    out = float(value)
+    try:
+        out = number_as_float(value)
+    except InputError:   # an integer of hundreds of digits
+        raise _fail(kind, name, f"is beyond a float's range, got {shown(value)}") from None
     if not math.isfinite(out):
         raise _fail(kind, name, f"must be finite, got {shown(value)}")
     return out

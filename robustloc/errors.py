@@ -145,3 +145,13 @@ def float_as_written(text: str) -> float:
     if value == 0.0 and any(c in "123456789" for c in text.lower().partition("e")[0]):
         raise InputError(f"number {shown(text)} is below a float's range (it would be read as 0)")
     return value
+
+
+def number_as_float(value: int | float) -> float:
+    """A JSON number as a float: JSON has one kind of number, and ``10**400`` written out
+    in digits is read as a Python int no float holds (``float()`` raises OverflowError, as
+    ``1e400`` would be inf). InputError for such an integer, naming it."""
+    try:
+        return float(value)
+    except OverflowError:
+        raise InputError(f"number {shown(value)} is beyond a float's range") from None

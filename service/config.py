@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from robustloc.bridges import keys
-from robustloc.errors import ConfigError, InputError, kind_text, shown
+from robustloc.errors import ConfigError, InputError, kind_text, number_as_float, shown
 from robustloc.graphs.mission import MissionModel
 from robustloc.graphs.planner import REFINE_SCORED
 from robustloc.graphs.records import BEARING_STD_MAX, COVARIANCE_SCALES, EstimatorConfig
@@ -221,7 +221,10 @@ def _coerce(name: str, value: Any) -> Any:
     if isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{name} must be a number, got {kind_text(value)}")
-        return float(value) + 0.0   # -0.0 is 0.0 (shown and journaled as such)
+        try:
+            return number_as_float(value) + 0.0   # -0.0 is 0.0 (shown and journaled as such)
+        except InputError as exc:   # 400 digits: an int no float holds
+            raise ConfigError(f"{name} {exc}") from None
     if isinstance(default, str):
         if not isinstance(value, str):
             raise ConfigError(f"{name} must be a string, got {kind_text(value)}")

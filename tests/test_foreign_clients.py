@@ -605,7 +605,7 @@ def test_a_bearing_with_a_field_of_the_wrong_type_is_refused_naming_it_as_the_lo
 def test_hostile_json_bearings_are_refused_each_with_its_reason_and_never_journaled(tmp_path):
     """A client bug's bearings over real Zenoh, each otherwise valid: a name given twice
     (``"azimuth"``, each value valid: which is meant?), a BOM, invalid UTF-8 in a string,
-    NaN, 1e400, a 2**70 vehicle, ``-0`` as the vehicle, 10 000 levels of nesting in an unknown
+    NaN, 1e400 (and a sigma or azimuth of 400 digits: an int no float holds), a 2**70 vehicle, ``-0`` as the vehicle, 10 000 levels of nesting in an unknown
     field, an empty payload, an optional field given as null. Each is refused, counted once
     under rejected.bearing, its reason one line on diagnostics naming what is wrong, and
     nothing of it is journaled; the valid bearing sent after them is used."""
@@ -618,6 +618,8 @@ def test_hostile_json_bearings_are_refused_each_with_its_reason_and_never_journa
         text.replace('"world"', '"wor\udcffld"'): "undecodable: bearing: payload is not UTF-8",
         text.replace('"azimuth": 0.5', '"azimuth": NaN'): "non-finite number NaN",
         text.replace('"sigma": 0.1', '"sigma": 1e400'): "undecodable: bearing: field 'sigma'",
+        text.replace('"sigma": 0.1', '"sigma": 1' + "0" * 400): "undecodable: bearing: field 'sigma' is beyond",
+        text.replace('"azimuth": 0.5', '"azimuth": -' + "9" * 400): "undecodable: bearing: field 'azimuth' is beyond",
         text.replace('"vehicle": 1', f'"vehicle": {2**70}'): "undecodable: bearing: field 'vehicle'",
         text.replace('"vehicle": 1', '"vehicle": -0'): "vehicle 0 published on vehicle 1's key",
         text[:-1] + ', "x": ' + "[" * 10_000 + "]" * 10_000 + "}": "undecodable: bearing: payload is nested too deeply",

@@ -51,7 +51,7 @@ hostile = st.one_of(
     # huge numbers: beyond float (read as inf), beyond int's text limit, a float where an int goes
     st.tuples(st.just("config"), st.sampled_from(
         [(k, t) for k in ("candidates", "step", "max_steps", "covariance_budget", "plan_candidates")
-         for t in ("1e400", "-1e400", "9" * 5000, "-" + "9" * 4400)]
+         for t in ("1e400", "-1e400", "9" * 5000, "-" + "9" * 4400, "9" * 400)]
         + [(k, t) for k in ("candidates", "max_steps", "plan_candidates") for t in ("1e308", "1.5", "4.9e-324")]
         + [("step", "4.9e-324"), ("step", "1e308"), ("covariance_budget", "-4.9e-324")]).map(
         lambda kv: ('{"%s": %s}' % kv).encode())),
@@ -423,6 +423,16 @@ def test_a_number_a_float_cannot_hold_is_refused_not_read_as_zero_or_infinity(tm
                 ok, body = _reply(client, key, ('{"%s": %s}' % (name, text)).encode())
                 error = _refusal(body)
                 assert f"number {text!r} is" in error and "float's range" in error, error
+                assert wait_until(lambda: core.counters["rejected.config"] == n + 1, 5), (name, text)
+                assert core.config == config and core.journal.appended == events, (name, text)
+        # the same number written as an integer's digits (JSON has no other kind): a Python
+        # int, which float() cannot hold either; refused so, named, not an internal error
+        for text in ("1" + "0" * 400, "-" + "9" * 400):
+            for name in ("step", "covariance_budget"):
+                n = core.counters["rejected.config"]
+                ok, body = _reply(client, key, ('{"%s": %s}' % (name, text)).encode())
+                error = _refusal(body)
+                assert error.startswith(f"{name} ") and "beyond a float's range" in error, error
                 assert wait_until(lambda: core.counters["rejected.config"] == n + 1, 5), (name, text)
                 assert core.config == config and core.journal.appended == events, (name, text)
         # zero written as zero is zero: the scenario's step, taken
