@@ -18,6 +18,7 @@ import logging
 from typing import TYPE_CHECKING, Any
 
 from robustloc.service.own_changes import link_fact
+from robustloc.service.states import Link, Mission, Phase
 
 if TYPE_CHECKING:
     from robustloc.service.vehicles import VehicleState
@@ -75,8 +76,6 @@ class RebootWatch:
         telemetry sample at all since (none behind its newest either: that is a reboot being
         confirmed, :meth:`clock_back`); without, at once (a sample in order came: its clock went
         on). Not a reboot, the change is its operator's, as any the service did not make."""
-        from robustloc.service.vehicles import Link
-
         reason, wall, since = vs.boot_like
         if now is not None and (vs.back_since is not None or self._core._waited(wall, now) <= max(
                 BOOT_LIKE_WAIT, 2.0 * vs.telemetry_period())):
@@ -121,8 +120,6 @@ class RebootWatch:
         reported (``link`` rebooted, ``vehicle.rebooted``, health degraded). The mission goes
         on with the others; with none left it stops. ``how``: how its clock showed it (None:
         it went back from the newest sample to ``t``)."""
-        from robustloc.service.vehicles import Link, Mission, Phase
-
         core = self._core
         newest = vs.newest_time
         # the journal's, serve's line's and the refusal's words of it
