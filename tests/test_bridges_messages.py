@@ -159,6 +159,20 @@ def test_non_finite_rejected_at_construction():
         Diagnostics(counters={"x": 1.5})
 
 
+def test_an_integer_no_float_holds_is_a_message_error_in_every_float_field():
+    """JSON has one kind of number: 10**400 written out in digits decodes as a Python int,
+    which float() cannot hold (OverflowError). Each float field refuses it as a MessageError
+    naming the field, as it refuses 1e400 (read as inf), not with an OverflowError."""
+    digits = "1" + "0" * 400
+    bearing = json.loads(Bearing(vehicle=1, time=1.5, azimuth=0.5, frame="world", sigma=0.1).to_bytes())
+    for name in ("time", "azimuth", "sigma"):
+        text = json.dumps({**bearing, name: 0}).replace(f'"{name}": 0', f'"{name}": -{digits}')
+        with pytest.raises(MessageError, match=f"field '{name}' is beyond a float's range"):
+            Bearing.from_bytes(text.encode())
+    with pytest.raises(MessageError, match=r"field 'source\[0\]' is beyond a float's range"):
+        Estimate(step=1, time=0.0, source=(int(digits), 0.0), source_cov=((1, 0), (0, 1)))
+
+
 def test_estimate_missing_observable_and_bad_pose():
     obj = json.loads(SAMPLES[2].to_bytes())
     del obj["observable"]
