@@ -25,6 +25,7 @@ import logging
 import queue
 import select
 import threading
+import time
 from typing import Any
 
 import zenoh
@@ -40,6 +41,10 @@ logger = logging.getLogger(__name__)
 
 ENDPOINT_SCHEMES = ("udpin", "udpout", "udp", "tcp", "tcpin")
 ENDPOINT_ROLES = ("gcs", "vehicle")
+#: s the endpoint may be idle (no datagram) with a frame cut short held for the next one to
+#: complete (:func:`~robustloc.bridges.framing.split_datagram`) before it is counted truncated:
+#: a serial-to-UDP bridge sends a frame's rest within milliseconds
+HELD_IDLE_S = 1.0
 
 
 def check_endpoint(endpoint: str) -> tuple[str, str, int]:
@@ -186,7 +191,7 @@ class UdpRouter:
                 logger.debug("write to %s failed: %s", self.endpoint, exc)
 
     def _read_endpoint(self) -> None:
-        pending, held = bytearray(), b""
+        pending, held, held_at = bytearray(), b"", 0.0
         while not self._stop.is_set():
             fd = getattr(self._conn, "fd", None)
             try:
@@ -196,6 +201,10 @@ class UdpRouter:
                 if self._stop.wait(0.2):
                     return
             if not ready:
+                if held and time.monotonic() - held_at > HELD_IDLE_S:
+                    # no datagram came to complete it: the vehicle went quiet after a frame cut short
+                    self._forward_from_endpoint(held, TRUNCATED)
+                    held = b""
                 continue
             try:
                 with self._io_lock:
@@ -217,6 +226,7 @@ class UdpRouter:
                 del pending[:used]
             else:   # a frame may end in the next datagram: the end held for it
                 chunks, held = split_datagram(held, bytes(data), self._checker, self._dialect)
+                held_at = time.monotonic()
             for chunk in chunks:
                 self._forward_from_endpoint(chunk.data, chunk.error)
 

@@ -252,3 +252,25 @@ def test_a_frame_split_over_two_datagrams_is_joined_and_a_truncated_one_loses_no
                 stats
     finally:
         vehicle.close()
+
+
+def test_a_datagram_cut_short_and_followed_by_none_is_counted_truncated(zenoh_session):
+    """The last datagram a vehicle sends before it goes quiet (a radio fading, a bridge
+    stopped) ends in a frame cut short: the router keeps it for a next datagram that would
+    complete it, but none comes, so once the endpoint is idle (HELD_IDLE_S, far longer than
+    a serial bridge takes to send a frame's rest) it is one ``truncated``, not a count that
+    never shows. The frame before it in that datagram went through at once."""
+    port = free_port("udp")
+    mav = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    beat = bytes(mav.heartbeat_encode(10, 3, 0, 15, 4).pack(mav))
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        with MavlinkLink(zenoh_session, 1, side="gcs", source_system=255, source_component=190) as gcs, \
+                UdpRouter(zenoh_session, 1, f"udpin:127.0.0.1:{port}", endpoint_role="vehicle") as router:
+            vehicle.sendto(beat + beat[:9], ("127.0.0.1", port))
+            assert gcs.recv_match("HEARTBEAT", timeout=5.0) is not None, router.stats
+            assert wait_until(lambda: router.stats["truncated"] == 1, 10), router.stats
+            stats = router.stats
+            assert (stats["from_endpoint"], stats["bad_crc"], stats["garbage"]) == (1, 0, 0), stats
+    finally:
+        vehicle.close()
