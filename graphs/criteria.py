@@ -416,21 +416,13 @@ def uncertainty_covariance(source, positions, azimuths, motion: MotionNoise, bea
     """
     u, m = _bearing_set(positions, azimuths)
     if vehicles is not None:
-        ids = np.asarray(vehicles)
-        if ids.shape != m.shape:
-            raise InputError(f"vehicles ({ids.shape[0] if ids.ndim else 0}) and azimuths ({m.shape[0]}) "
-                             "differ in length")
         if step_covs is not None:
             raise InputError("step_covs and vehicles exclude each other: the steps are read per vehicle")
-        chains = [ids == v for v in np.unique(ids)]
-        if len(chains) > 1:
-            normal, b = np.zeros((2, 2)), np.zeros((2, 2))
-            for own in chains:
-                parts = uncertainty_parts(source, u[own], m[own], step_covariances(u[own], motion),
-                                          bearing_std, model_sigma)
-                normal, b = normal + parts.normal, b + parts.b
-            a_inv = np.linalg.inv(normal)
-            return a_inv @ b @ a_inv
+        ids = walk_labels(vehicles, m.shape[0])
+        if np.unique(ids).size > 1:
+            parts = walk_uncertainty_parts(source, u, m, motion, bearing_std, model_sigma, ids)
+            a_inv = np.linalg.inv(parts.normal)
+            return a_inv @ parts.b @ a_inv
     q = step_covariances(u, motion) if step_covs is None else np.asarray(step_covs, dtype=float)
     parts = uncertainty_parts(source, u, m, q, bearing_std, model_sigma)
     a_inv = np.linalg.inv(parts.normal)
@@ -472,6 +464,43 @@ def uncertainty_parts(source, positions, azimuths, step_covs, bearing_std: float
     cross = tj[:, :, None] * j[:, None, :]                      # (T j) j^T
     b = np.sum(cross + np.swapaxes(cross, 1, 2) + w_kk[:, None, None] * (j[:, :, None] * j[:, None, :]), axis=0)
     return UncertaintyParts(normal=j.T @ j, b=b, t=t_cum[-1], s_last=cum[-1])
+
+
+def walk_labels(walks, k: int) -> np.ndarray:
+    """``walks`` as the (k,) integer array naming each bearing's vehicle (its random walk),
+    or InputError."""
+    ids = np.asarray(walks)
+    if ids.shape != (k,):
+        raise InputError(f"vehicles ({ids.shape[0] if ids.ndim else 0}) and azimuths ({k}) differ in length")
+    if ids.size and not np.issubdtype(ids.dtype, np.integer):
+        raise InputError(f"vehicles must be integers, got {ids.dtype}")
+    return ids
+
+
+def walk_uncertainty_parts(source, positions, azimuths, motion: MotionNoise, bearing_std: float,
+                           model_sigma: float, walks, own: int | None = None) -> UncertaintyParts:
+    """:func:`uncertainty_parts` of a fleet's bearings: ``walks`` (K,) names the vehicle of
+    each. Each vehicle's positions are its own random walk from its own start, independent of
+    the others', so W is block diagonal by vehicle: ``normal`` and ``b`` are the sums of each
+    vehicle's parts over its own bearings (in order, its steps read from its own positions),
+    and ``t`` and ``s_last`` are vehicle ``own``'s (the one whose next bearing the planner
+    adds; zeros when it has none, or ``own`` is None). One vehicle: its parts, bit for bit."""
+    u = np.asarray(positions, dtype=float)
+    m = np.asarray(azimuths, dtype=float)
+    ids = walk_labels(walks, m.shape[0])
+    normal = b = None
+    t, s_last = np.zeros((2, 2)), np.zeros((2, 2))
+    for v in np.unique(ids):
+        rows = ids == v
+        parts = uncertainty_parts(source, u[rows], m[rows], step_covariances(u[rows], motion), bearing_std,
+                                  model_sigma)
+        normal = parts.normal if normal is None else normal + parts.normal
+        b = parts.b if b is None else b + parts.b
+        if own is not None and v == own:
+            t, s_last = parts.t, parts.s_last
+    if normal is None:
+        normal, b = np.zeros((2, 2)), np.zeros((2, 2))
+    return UncertaintyParts(normal=normal, b=b, t=t, s_last=s_last)
 
 
 def _compiled():

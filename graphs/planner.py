@@ -55,6 +55,8 @@ from robustloc.graphs.criteria import (
     scores_tied,
     step_covariances,
     uncertainty_parts,
+    walk_labels,
+    walk_uncertainty_parts,
 )
 from robustloc.graphs.guard import TrapGuard, default_guard
 from robustloc.graphs.models import MotionNoise, azimuth_gradient, identification_row, wrap_angle
@@ -95,7 +97,10 @@ class PlannerState:
     motion: per-step motion noise; bearing_std: sigma_m, rad; model_sigma: sigma_f, m;
     joint_cov: (4, 4) joint covariance of (u_K, s) in that order (from iSAM2), needed by the
     posterior family, else None; heading: the robot's current heading, rad, or None (only a
-    tie between the candidates reads it: :func:`orbit_heading`).
+    tie between the candidates reads it: :func:`orbit_heading`); walks: (K,) the vehicle of
+    each bearing, for a fleet (each vehicle's positions its own random walk: the uncertainty
+    family's U U^T, criteria.walk_uncertainty_parts), with own_walk the vehicle that plans;
+    None: one walk through every position.
     """
 
     positions: np.ndarray
@@ -108,6 +113,8 @@ class PlannerState:
     model_sigma: float = 0.0
     joint_cov: np.ndarray | None = None
     heading: float | None = None
+    walks: np.ndarray | None = None
+    own_walk: int | None = None
 
     def __post_init__(self) -> None:
         for name, shape in (("positions", (None, 2)), ("azimuths", (None,)), ("source", (2,)), ("current", (2,))):
@@ -136,10 +143,15 @@ class PlannerState:
             if isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h):
                 raise InputError(f"PlannerState.heading must be None or a finite number, got {h!r}")
             object.__setattr__(self, "heading", float(h))
+        if self.walks is not None:
+            walks = walk_labels(self.walks, self.positions.shape[0]).copy()
+            walks.setflags(write=False)
+            object.__setattr__(self, "walks", walks)
 
     @classmethod
     def from_checked(cls, positions, azimuths, source, current, step: float, motion: MotionNoise,
-                     bearing_std: float, model_sigma: float, joint_cov, heading: float | None = None) -> PlannerState:
+                     bearing_std: float, model_sigma: float, joint_cov, heading: float | None = None,
+                     walks=None, own_walk: int | None = None) -> PlannerState:
         """A state from arrays already known to be finite float64 of the right shapes (the
         estimator's, as :func:`robustloc.graphs.policy.knowledge_from_estimator` reads them):
         no O(K) checks or copies (the arrays are made read-only in place); the joint is
@@ -154,7 +166,9 @@ class PlannerState:
         for name, v in (("positions", positions), ("azimuths", azimuths), ("source", source), ("current", current),
                         ("step", float(step)), ("motion", motion), ("bearing_std", float(bearing_std)),
                         ("model_sigma", float(model_sigma)), ("joint_cov", joint_cov),
-                        ("heading", None if heading is None else float(heading))):
+                        ("heading", None if heading is None else float(heading)),
+                        ("walks", None if walks is None else walk_labels(walks, positions.shape[0])),
+                        ("own_walk", own_walk)):
             object.__setattr__(self, name, v)
         return self
 
@@ -175,6 +189,9 @@ class PlannerState:
 
     @cached_property
     def uncertainty(self) -> UncertaintyParts:
+        if self.walks is not None:
+            return walk_uncertainty_parts(self.source, self.positions, self.azimuths, self.motion,
+                                          self.bearing_std, self.model_sigma, self.walks, self.own_walk)
         return uncertainty_parts(self.source, self.positions, self.azimuths, self.step_covs,
                                  self.bearing_std, self.model_sigma)
 

@@ -222,7 +222,11 @@ class Knowledge:
     (u_K, s) of this vehicle, or None; own_position (2,) / own_azimuth: this vehicle's latest
     bearing, None before it has one; first_azimuth: its first bearing (baselines);
     step_index: its steps so far; pending (P, 2): the other vehicles' targets not yet
-    measured; step, motion, bearing_std (rad), model_sigma (m): the mission model;
+    measured; vehicles (K,) / pending_vehicles (P,): a fleet's vehicle of each bearing and
+    of each pending target, with vehicle the one that plans (the uncertainty family's U U^T
+    takes each vehicle's positions as its own random walk; a pending target with no vehicle
+    named starts a walk of its own); None: one walk; step, motion, bearing_std (rad),
+    model_sigma (m): the mission model;
     reference_range: the circle baseline's radius, m (None: the range to the estimate);
     steps_left: the steps this vehicle has left in its mission, this one included (None: no
     known end; the adaptive family's longest leg, planner.adaptive_leg); range_floor,
@@ -253,6 +257,9 @@ class Knowledge:
     #: ``source`` is the estimator's pre-entry estimate, which a guarded rule does not plan on
     #: (module docstring, step 4)
     observable: bool = True
+    vehicles: np.ndarray | None = None
+    pending_vehicles: np.ndarray | None = None
+    vehicle: int | None = None
     #: the arrays are the estimator's (finite float64, the shapes above; set by
     #: knowledge_from_estimator): the planner's state skips its O(K) checks
     from_estimator: bool = field(default=False, repr=False, compare=False)
@@ -402,6 +409,7 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     source = np.asarray(know.source, dtype=float)
     positions, azimuths = know.positions, know.azimuths
     pending = know.pending if know.from_estimator else np.asarray(know.pending, dtype=float).reshape(-1, 2)
+    walks = _walks(know, len(pending))
     if len(pending):
         positions = np.concatenate([positions, pending])
         azimuths = np.concatenate([azimuths, azimuth(source, pending).reshape(-1)])
@@ -412,7 +420,8 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
         weights = PAPER_UNSCALED
     build = PlannerState.from_checked if know.from_estimator else PlannerState
     state = build(positions, azimuths, source, know.current, know.step, weights["motion"],
-                  weights["bearing_std"], weights["model_sigma"], joint, heading=know.heading)
+                  weights["bearing_std"], weights["model_sigma"], joint, heading=know.heading,
+                  walks=walks, own_walk=know.vehicle)
     block = 1
     if rule.family == "adaptive" and joint is not None:
         horizon, block, _ = adaptive_leg(state, know.steps_left, horizon)
@@ -422,6 +431,18 @@ def next_heading(know: Knowledge, rule: Rule | str, rng: np.random.Generator | N
     if mode == "plan" and res.criterion.key != crit.key:
         mode = "warmup"
     return Decision(float(res.heading), float(res.score), res.criterion.key, mode, res.headings, res.scores)
+
+
+def _walks(know: Knowledge, n_pending: int) -> np.ndarray | None:
+    """The vehicle of each of the planner's rows (bearings, then pending targets) for a fleet,
+    or None (one walk). A pending target whose vehicle is not named is a walk of its own."""
+    if know.vehicles is None:
+        return None
+    named = np.zeros(0, dtype=np.int64) if know.pending_vehicles is None else np.asarray(know.pending_vehicles)
+    if named.size > n_pending:
+        raise InputError(f"pending_vehicles names {named.size} vehicles for {n_pending} pending targets")
+    unnamed = -np.arange(1, n_pending - named.size + 1, dtype=np.int64)   # no vehicle's id is negative
+    return np.concatenate([np.asarray(know.vehicles), named.astype(np.int64, copy=False), unnamed])
 
 
 def planner_error_decision(know: Knowledge) -> Decision:
@@ -436,7 +457,7 @@ def planner_error_decision(know: Knowledge) -> Decision:
 
 
 def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, step: float, motion: MotionNoise,
-                             bearing_std: float, model_sigma: float = 0.0, pending=(),
+                             bearing_std: float, model_sigma: float = 0.0, pending=(), pending_vehicles=None,
                              reference_range: float | None = None, steps_left: int | None = None,
                              moved=None) -> Knowledge:
     """What ``vehicle`` knows, read off an estimator (graphs.estimator) the one way the
@@ -444,7 +465,9 @@ def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, s
     source estimate of ``snapshot`` (the estimator's last EstimateSnapshot, or None) and
     whether the source is in the graph (its ``observable``; no snapshot: not), the
     (u_K, s) joint covariance when the rule needs it, and the vehicle's own first and
-    latest bearings. ``pending``: the other vehicles' targets (P, 2) not yet measured;
+    latest bearings. ``pending``: the other vehicles' targets (P, 2) not yet measured, and
+    ``pending_vehicles`` (P,) their vehicles (a fleet's U U^T continues each vehicle's own walk
+    to its target; None: each target a walk of its own);
     ``steps_left``: the vehicle's steps left in the mission, this one included (None: no known end).
     ``moved``: (dx, dy) m, world frame, the vehicle has driven by its own odometry since its
     latest pose, not in the graph (no bearing was taken where it stopped: an operator drove
@@ -473,9 +496,15 @@ def knowledge_from_estimator(est, snapshot, vehicle: int, rule: Rule | str, *, s
         raise InputError("pending targets must be finite")
     if steps_left is not None and (isinstance(steps_left, bool) or not isinstance(steps_left, int) or steps_left < 1):
         raise InputError(f"steps_left must be None or an integer >= 1, got {steps_left!r}")
+    vehicles = est.bearing_vehicles()
+    if pending_vehicles is not None:
+        pending_vehicles = np.array(pending_vehicles, dtype=np.int64).reshape(-1)
+        if pending_vehicles.size != len(pending):
+            raise InputError(f"pending_vehicles names {pending_vehicles.size} vehicles for {len(pending)} pending targets")
     return Knowledge(positions=positions, azimuths=azimuths, current=pose[:2], heading=float(pose[2]), source=source,
                      joint_cov=joint, own_position=own_pos, own_azimuth=own_az, first_azimuth=first_az,
                      step_index=len(est.tracks[vehicle].steps), step=float(step), motion=motion,
                      bearing_std=float(bearing_std), model_sigma=float(model_sigma), pending=pending,
                      reference_range=reference_range, steps_left=steps_left, range_floor=floor,
-                     observable=observable, from_estimator=True)
+                     observable=observable, vehicles=vehicles, pending_vehicles=pending_vehicles,
+                     vehicle=vehicle if vehicles is not None else None, from_estimator=True)

@@ -586,13 +586,14 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         rule = parse_rule(c.criterion, guard=c.guard, candidates=c.candidates, refine=c.refine)
         # other vehicles' pending moves: their targets, measured there as predicted (not one an
         # operator has: what it does is no step of the service's, and the move is given up)
-        pending = [o.target for o in self.vehicles.values()
-                   if o is not vs and o.target is not None and o.phase in (Phase.MOVING, Phase.AWAITING_BEARING)
-                   and o.control == Control.SERVICE]
+        others = [o for o in self.vehicles.values()
+                  if o is not vs and o.target is not None and o.phase in (Phase.MOVING, Phase.AWAITING_BEARING)
+                  and o.control == Control.SERVICE]
         sc = self.mission_model
         know = knowledge_from_estimator(self.est, self.snapshot, vs.vehicle, rule, step=self._step(),
                                         motion=sc.motion_noise, bearing_std=sc.bearing_std,
-                                        model_sigma=sc.model_sigma, pending=pending,
+                                        model_sigma=sc.model_sigma, pending=[o.target for o in others],
+                                        pending_vehicles=[o.vehicle for o in others],
                                         steps_left=max(c.max_steps - vs.steps, 1) if c.max_steps else None,
                                         moved=self._moved_since_pose(vs))
         try:

@@ -289,6 +289,7 @@ def _decide(est, snap, vehicle: int, rule, spec: RunSpec, k: int, pending, rng,
     scn = spec.scenario
     know = knowledge_from_estimator(est, snap, vehicle, rule, step=scn.step, motion=scn.motion_noise,
                                     bearing_std=scn.bearing_std, model_sigma=scn.model_sigma, pending=pending,
+                                    pending_vehicles=range(1, len(pending) + 1),
                                     reference_range=reference_range, steps_left=spec.steps - k + 1)
     try:
         return next_heading(know, rule, rng), 0, ""

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from robustloc.errors import InputError, ObservabilityError
-from robustloc.graphs.criteria import NAMES, Criterion, all_criteria, pseudo_linear_estimate
+from robustloc.graphs.criteria import (NAMES, Criterion, all_criteria, covariance_criteria_2x2, pseudo_linear_estimate,
+                                       uncertainty_covariance)
 from robustloc.graphs.guard import TrapGuard
 from robustloc.graphs.models import MotionNoise, azimuth, motion_step, wrap_angle
 from robustloc.graphs.planner import (
@@ -712,3 +713,37 @@ def test_planner_state_heading_is_checked():
         with pytest.raises(InputError):
             PlannerState(u, m, [0, 1], u[-1], 0.01, heading=bad)
     assert PlannerState(u, m, [0, 1], u[-1], 0.01, heading=1).heading == 1.0
+
+
+def test_a_fleets_uncertainty_scores_continue_the_planning_vehicles_own_walk():
+    """A fleet's U U^T takes each vehicle's positions as its own random walk
+    (criteria.walk_uncertainty_parts): a candidate's score is U U^T of every vehicle's
+    bearings plus the candidate's, appended to the planning vehicle's walk, computed whole.
+    With ``walks`` the fast scores equal that, for the planning vehicle and for the other;
+    read as one walk through the interleaved rounds (each jump between the vehicles a step),
+    they do not."""
+    rng = np.random.default_rng(7)
+    src, step = np.array([0.0, 1.0]), 0.01
+    noise = MotionNoise(0.03 * math.sqrt(3), math.radians(3.0) * math.sqrt(3))
+    sigma = math.radians(1.0)
+    starts = (np.array([0.0, 0.0]), np.array([0.5, 2.0]))
+    walks_of = [np.vstack([s, s + np.cumsum(step * np.stack([np.cos(h), np.sin(h)], 1), axis=0)])
+                for s, h in zip(starts, (rng.uniform(-np.pi, np.pi, 29), rng.uniform(-np.pi, np.pi, 29)))]
+    rounds = np.stack(walks_of, axis=1).reshape(-1, 2)               # v1, v2, v1, v2, ...
+    walks = np.tile([1, 2], 30)
+    m = azimuth(src, rounds) + rng.normal(0.0, sigma, rounds.shape[0])
+    headings = np.linspace(-np.pi, np.pi, 24, endpoint=False)
+    for own in (1, 2):
+        current = walks_of[own - 1][-1]
+        state = PlannerState(rounds, m, src, current, step, noise, sigma, walks=walks, own_walk=own)
+        fast = candidate_scores(state, "uncertainty", headings)["d"]
+        whole = []
+        for a in headings:
+            p = current + step * np.array([math.cos(a), math.sin(a)])
+            cov = uncertainty_covariance(src, np.vstack([rounds, p]), np.append(m, azimuth(src, p)), noise, sigma,
+                                         vehicles=np.append(walks, own))
+            whole.append(float(covariance_criteria_2x2(cov[0, 0], cov[0, 1], cov[1, 1])["d"]))
+        np.testing.assert_allclose(fast, whole, rtol=1e-9)
+        one_walk = candidate_scores(PlannerState(rounds, m, src, current, step, noise, sigma), "uncertainty",
+                                    headings)["d"]
+        assert np.max(np.abs(one_walk / np.asarray(whole) - 1.0)) > 0.5, own
