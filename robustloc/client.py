@@ -31,7 +31,7 @@ from robustloc.bridges.zenoh_session import (
     open_session,
     settings_from_args,
 )
-from robustloc.errors import ConfigError, InputError, RobustlocError, TransportError, float_as_written
+from robustloc.errors import ConfigError, InputError, RobustlocError, TransportError, float_as_written, shown
 
 MISSION_COMMANDS = ("start", "pause", "resume", "stop", "status")
 RETRY = 0.05   # s between gets while the session is still meeting the service
@@ -72,9 +72,9 @@ def parse_changes(items: list[str]) -> dict[str, Any]:
     for item in items:
         key, sep, text = item.partition("=")
         if not sep or not key:
-            raise ConfigError(f"config set takes KEY=VALUE, got {item!r}")
+            raise ConfigError(f"config set takes KEY=VALUE, got {shown(item)}")
         if key in out:   # the service refuses a name given twice; so does its client, before sending
-            raise ConfigError(f"config set names {key!r} twice: give each key once")
+            raise ConfigError(f"config set names {shown(key)} twice: give each key once")
         try:
             out[key] = json.loads(text, parse_float=float_as_written)
         except InputError as exc:   # 1e-400 would be sent as 0 (for step: the scenario's step)
