@@ -144,14 +144,21 @@ def test_qgc_go_to_location_while_the_service_drives_pauses_it_and_stands(tmp_pa
         assert wait_until(lambda: query_json(pair.b, health)["vehicles_paused_by_operator"] == [1], 5)
 
 
+def _paused_by(svc, qgc, command: int, stands) -> None:
+    """QGC's ``command`` accepted by the rover, the vehicle paused by its operator and the
+    pause journaled, then the operator's choice (``stands``) standing with nothing from the service."""
+    vs = svc.core.vehicles[1]
+    _accepted(qgc, command)
+    assert wait_until(lambda: vs.control == "paused-by-operator", 5), vs.control
+    _journaled(svc, "paused-by-operator")
+    _stands(svc, stands)
+
+
 def test_qgc_hold_then_go_to_location_from_hold_stays_the_operators_until_resume(tmp_path):
     with qgc_beside_the_service(tmp_path, max_steps=400) as (svc, sitl, qgc, pair):
         vs = svc.core.vehicles[1]
         qgc.set_mode(HOLD)
-        _accepted(qgc, M.MAV_CMD_DO_SET_MODE)
-        assert wait_until(lambda: vs.control == "paused-by-operator", 5), vs.control
-        _journaled(svc, "paused-by-operator")
-        _stands(svc, lambda: sitl.state().mode == HOLD)
+        _paused_by(svc, qgc, M.MAV_CMD_DO_SET_MODE, lambda: sitl.state().mode == HOLD)
         # "Go to location" from HOLD: QGC's CHANGE_MODE flag puts the rover in GUIDED first
         here = sitl.state().believed
         goal = (here[0] - 0.3, here[1] + 0.4)
@@ -168,10 +175,7 @@ def test_qgc_disarm_pauses_and_its_arm_does_not_hand_back(tmp_path):
     with qgc_beside_the_service(tmp_path, max_steps=400) as (svc, sitl, qgc, pair):
         vs = svc.core.vehicles[1]
         qgc.arm(False)
-        _accepted(qgc, M.MAV_CMD_COMPONENT_ARM_DISARM)
-        assert wait_until(lambda: vs.control == "paused-by-operator", 5), vs.control
-        _journaled(svc, "paused-by-operator")
-        _stands(svc, lambda: not sitl.state().armed)
+        _paused_by(svc, qgc, M.MAV_CMD_COMPONENT_ARM_DISARM, lambda: not sitl.state().armed)
         qgc.arm(True)   # the operator arms it again: still the operator's
         _accepted(qgc, M.MAV_CMD_COMPONENT_ARM_DISARM)
         assert wait_until(lambda: sitl.state().armed, 5)
