@@ -1,15 +1,26 @@
 """SIGTERM / SIGINT as a ``threading.Event`` the command-line tools stop on.
 
-A Python signal handler runs in the main thread between two bytecodes, possibly while that
-thread is inside ``Event.wait`` holding the event's condition lock, or inside logging holding
-a handler's lock: setting the event (or logging) there can deadlock the process on its own
-lock (``robustloc serve`` hung so on a SIGTERM just after its start line). The handler here
-only starts a thread that logs and sets the event once the main thread lets go.
+Two ways a stop signal was lost, both seen:
+
+- The kernel gives a process-directed signal to any thread that does not block it, and the
+  tools run many (Zenoh's runtime, the transports' readers). Python runs its handler only in
+  the main thread, and only when that thread runs bytecode: a main thread blocked in
+  ``stop.wait()`` with no timeout never woke when the signal landed elsewhere (``robustloc sim``
+  ignored a SIGTERM so, about 1 run in 6 beside two CPU hogs).
+- A handler runs between two bytecodes, possibly while the main thread is inside
+  ``Event.wait`` holding the event's condition lock, or inside logging holding a handler's
+  lock: setting the event (or logging) there can deadlock the process on its own lock
+  (``robustloc serve`` hung so on a SIGTERM just after its start line).
+
+So the handler does nothing. The interpreter's C-level handler, which runs in whichever
+thread took the signal, writes the signal's number to a wakeup pipe
+(:func:`signal.set_wakeup_fd`); a thread of this module reads it, logs it and sets the event.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import threading
 from typing import Any
@@ -19,24 +30,56 @@ log = logging.getLogger(__name__)
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
-def stop_on_signals(stop: threading.Event, note: bool = False) -> dict[int, Any]:
-    """Set ``stop`` on SIGINT / SIGTERM (``note``: log the signal at info); the handlers it
-    replaced, for :func:`restore_signals`. Outside the main thread nothing is installed."""
+def _ignore(_signum: int, _frame: Any) -> None:
+    """The Python-level handler: the wakeup pipe's reader does the work."""
+
+
+class _Watch:
+    """The wakeup pipe, its reader thread and what was there before."""
+
+    def __init__(self, stop: threading.Event, note: bool) -> None:
+        self.read_fd, self.write_fd = os.pipe()
+        os.set_blocking(self.write_fd, False)   # the C handler must never block
+        self.stop, self.note = stop, note
+        self.previous_fd = signal.set_wakeup_fd(self.write_fd, warn_on_full_buffer=False)
+        self.handlers = {s: signal.signal(s, _ignore) for s in STOP_SIGNALS}
+        self.thread = threading.Thread(target=self._read, name="stop-signals", daemon=True)
+        self.thread.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                got = os.read(self.read_fd, 64)
+            except OSError:   # closed by restore
+                return
+            if not got:   # the write end closed: restored
+                return
+            for signum in got:
+                if signum in STOP_SIGNALS:
+                    if self.note:
+                        log.info("signal %d: stopping", signum)
+                    self.stop.set()
+
+    def restore(self) -> None:
+        for s, handler in self.handlers.items():
+            signal.signal(s, handler)
+        signal.set_wakeup_fd(self.previous_fd)
+        os.close(self.write_fd)   # the reader reads the end of the pipe and returns
+        self.thread.join(timeout=5.0)
+        os.close(self.read_fd)
+
+
+def stop_on_signals(stop: threading.Event, note: bool = False) -> dict[str, Any]:
+    """Set ``stop`` on SIGINT / SIGTERM, whichever thread takes it (``note``: log the signal at
+    info); what :func:`restore_signals` puts back. Outside the main thread nothing is installed
+    (only the main thread may set handlers)."""
     if threading.current_thread() is not threading.main_thread():
         return {}
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        def stopping() -> None:
-            if note:
-                log.info("signal %d: stopping", signum)
-            stop.set()
-
-        threading.Thread(target=stopping, name=f"signal-{signum}", daemon=True).start()
-
-    return {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
+    return {"watch": _Watch(stop, note)}
 
 
-def restore_signals(previous: dict[int, Any]) -> None:
-    """Put back the handlers :func:`stop_on_signals` replaced."""
-    for s, handler in previous.items():
-        signal.signal(s, handler)
+def restore_signals(previous: dict[str, Any]) -> None:
+    """Put back the handlers and the wakeup fd :func:`stop_on_signals` replaced."""
+    watch = previous.get("watch")
+    if watch is not None:
+        watch.restore()
