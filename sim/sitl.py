@@ -112,7 +112,12 @@ class SitlVehicle:
         """Queue a received message for the rover (any thread); ``link``: the index in
         ``rover.transports`` of the link it came on (its answers go back there, as
         ArduPilot answers on the asking channel), None: not known (answers on every link)."""
-        self._inbox.put((msg, link))
+        self.deliver_all([msg], link)
+
+    def deliver_all(self, msgs: list[Any], link: int | None = None) -> None:
+        """Queue messages read together (a datagram's) for the rover, handled in one pass with
+        no output of the rover's loop between them."""
+        self._inbox.put((msgs, link))
 
     def state(self) -> RoverState:
         with self._lock:
@@ -174,7 +179,7 @@ class SitlVehicle:
     def _deliver_from(self, link: int) -> Callable[[Any], None]:
         """The inbox of the transport that will be ``rover.transports[link]`` (the loop, which
         reads it, starts once every transport is in place)."""
-        return lambda msg: self.deliver(msg, link)
+        return lambda msgs: self.deliver_all(msgs, link)
 
     def _put_bearing(self, publisher: Any, payload: bytes) -> None:
         if self.bearing_keys is None:
@@ -209,11 +214,13 @@ class SitlVehicle:
                 if not cfg.lockstep:
                     timeout = min(timeout, cfg.tick_us / 1e6)
                 try:
-                    msg, link = self._inbox.get(timeout=timeout)
+                    msgs, link = self._inbox.get(timeout=timeout)
                 except queue.Empty:
                     continue
                 with self._lock:
-                    rover.handle(msg, time.monotonic(), self._link(link))
+                    wall = time.monotonic()
+                    for msg in msgs:
+                        rover.handle(msg, wall, self._link(link))
         except Exception as exc:  # surfaced by stop(); the thread must not die silently
             logger.exception("SITL rover loop failed")
             self._error = exc
@@ -223,10 +230,11 @@ class SitlVehicle:
     def _drain(self, wall: float) -> None:
         while True:
             try:
-                msg, link = self._inbox.get_nowait()
+                msgs, link = self._inbox.get_nowait()
             except queue.Empty:
                 return
-            self.rover.handle(msg, wall, self._link(link))
+            for msg in msgs:
+                self.rover.handle(msg, wall, self._link(link))
 
     def _link(self, index: int | None) -> Transport | None:
         transports = self.rover.transports

@@ -5,9 +5,11 @@
 - :class:`ZenohTransport`: MAVLink over Zenoh through
   :class:`robustloc.bridges.mavlink_link.MavlinkLink` (vehicle side, optionally signed).
 
-Both frame MAVLink 2 (ardupilotmega dialect) from component 1 (autopilot) and hand
-every parsed received message to a ``deliver`` callback (any thread). Several may be
-active at once: the rover sends every output to all of them.
+Both frame MAVLink 2 (ardupilotmega dialect) from component 1 (autopilot) and hand the
+parsed received messages to a ``deliver`` callback (any thread), as a list of those read
+together: a datagram's messages in one list, which the rover handles in one pass, as Rover's
+loop reads all a link has before its next scheduled task (a mode flip in one datagram shows
+in no heartbeat). Several may be active at once: the rover sends every output to all of them.
 """
 
 from __future__ import annotations
@@ -39,14 +41,15 @@ class Transport(Protocol):
     def send(self, msg: Any) -> None: ...
 
 
-Inbox = Callable[[Any], None]
+Inbox = Callable[[list[Any]], None]   # the messages read together, in their order
 
 
 class MavutilTransport:
     """A pymavlink ``mavutil`` connection (``udpout:``, ``udpin:``, ``tcp:``, ``tcpin:`` ...).
 
     Frames are MAVLink 2 (ardupilotmega dialect) from ``source_system``/``component``. A
-    reader thread hands every parsed message to ``deliver``.
+    reader thread hands the parsed messages to ``deliver``: each with those already read
+    (the rest of its datagram) in one list.
     """
 
     def __init__(self, device: str, source_system: int, deliver: Inbox, signing: Any = None,
@@ -90,8 +93,22 @@ class MavutilTransport:
                 logger.debug("%s: receive error %s", self.device, exc)
                 time.sleep(0.05)
                 continue
-            if msg is not None and msg.get_type() != "BAD_DATA":
-                self._deliver(msg)
+            if msg is None:
+                continue
+            batch = [msg]
+            # the rest of what was read with it (its datagram): parsed now, handed over together
+            while self.conn.mav.buf_len() > 0:
+                try:
+                    more = self.conn.recv_match(blocking=False)
+                except (OSError, ValueError) as exc:
+                    logger.debug("%s: receive error %s", self.device, exc)
+                    break
+                if more is None:
+                    break
+                batch.append(more)
+            batch = [m for m in batch if m.get_type() != "BAD_DATA"]
+            if batch:
+                self._deliver(batch)
 
     def send(self, msg: Any) -> None:
         if self._closed.is_set():
@@ -125,7 +142,7 @@ class ZenohTransport:
         self.link = MavlinkLink(session, vehicle, side="vehicle", prefix=prefix,
                                 source_system=vehicle if system is None else system,
                                 source_component=component, signing=signing, recv_queue=False)
-        self.link.add_callback(deliver)
+        self.link.add_callback(lambda msg: deliver([msg]))   # a Zenoh sample: one frame
 
     def __repr__(self) -> str:
         return "ZenohTransport()"

@@ -77,14 +77,10 @@ def test_manual_then_guided_in_one_datagram_the_heartbeat_never_shows_manual_and
             assert [a.result for a in acks if a is not None] == [M.MAV_RESULT_ACCEPTED] * 2, acks
             assert wait_until(lambda: vs.control == "paused-by-operator", 15), \
                 (vs.control, [kv for kv in sorted(c.items()) if kv[0].startswith(("vehicle", "command"))])
-            assert wire.since(seen), "no heartbeat after the flip"
-            if MANUAL in wire.since(seen):
-                # the stand-in's UDP reader hands its messages over one at a time, and under load
-                # its loop may send the MANUAL heartbeat between the two (Rover reads a datagram
-                # whole): then the heartbeat shows the takeover, as it does any mode change
-                assert "left GUIDED/armed (mode 0" in vs.control_reason, vs.control_reason
-            else:
-                assert "no destination" in vs.control_reason, vs.control_reason
+            # the two handled in one pass (a datagram's messages are, as Rover reads them):
+            # no heartbeat shows MANUAL, and the stop of the destination reports tells
+            assert wire.since(seen) and MANUAL not in wire.since(seen), wire.since(seen)
+            assert "no destination" in vs.control_reason, vs.control_reason
             _journaled(svc, "paused-by-operator")
             _stands(svc, lambda: sitl.state().mode == GUIDED and not sitl.state().moving)
         finally:
