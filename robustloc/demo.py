@@ -50,6 +50,7 @@ from robustloc.service.daemon import Service
 from robustloc.service.foxglove import FAN_CANDIDATES, FoxgloveView, add_foxglove_arguments, covariance_ellipse, view_from_args
 from robustloc.service.foxglove import subscribe as subscribe_view
 from robustloc.service.journal import check_creatable_dir, make_dir
+from robustloc.signals import restore_signals, stop_on_signals
 from robustloc.sim.plots import map_axes, save_figure, stamp
 from robustloc.sim.report import metre_decimals
 from robustloc.sim.scenarios import load_scenario
@@ -395,9 +396,15 @@ def _run_demo(args: argparse.Namespace) -> int:
         result = run_demo_mission(opts, view)
         print(result.table())
         if view.port is not None:
-            try:   # from the line on: a stop the moment a reader sees it is the awaited one
+            # from the line on: a stop the moment a reader sees it is the awaited one; taken by
+            # whichever thread the kernel hands it to (robustloc.signals), as serve's and sim's
+            stop = threading.Event()
+            previous = stop_on_signals(stop)
+            try:
                 print(f"robustloc demo: the live view stays on {view.url}; Ctrl-C to stop", flush=True)
-                threading.Event().wait()
-            except KeyboardInterrupt:
+                stop.wait()
+            except KeyboardInterrupt:   # a Ctrl-C before the handlers were in place
                 pass
+            finally:
+                restore_signals(previous)
     return 0 if result.completed else 1
