@@ -51,6 +51,7 @@ from robustloc.bridges import keys
 from robustloc.bridges.messages import Bearing
 from robustloc.bridges.zenoh_session import ZenohSettings, declare_bearing_publisher, open_session
 from robustloc.errors import RobustlocError
+from robustloc.signals import restore_signals, stop_on_signals
 
 
 def read_sensor() -> float:
@@ -128,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
                 looked["at"] = here
             looked["last"] = here
 
+    # Ctrl-C or SIGTERM sets ``done`` from whichever thread the kernel hands it to (Zenoh's
+    # own threads among them): a main thread asleep in done.wait() would never see it else
+    previous = stop_on_signals(done)
     try:
         if args.beacon:
             sub = s.declare_subscriber(keys.mavlink_out(args.prefix, args.vehicle), on_mavlink)
@@ -141,9 +145,8 @@ def main(argv: list[str] | None = None) -> int:
             while not done.is_set():
                 publish(read_sensor())
                 done.wait(1.0 / args.rate)
-    except KeyboardInterrupt:
-        pass
     finally:
+        restore_signals(previous)
         s.close()
     return 0
 

@@ -33,9 +33,15 @@ def test_the_example_publisher_listens_nowhere():
             "the example did not connect"
         assert sensor.poll() is None, sensor.stderr.read().decode()
         assert listening_ports(sensor.pid) == set()
-    finally:
+        # SIGTERM (a supervisor, the tests' own teardown) and Ctrl-C stop it cleanly, whichever
+        # thread takes the signal: its session closed, exit 0, no traceback
         sensor.terminate()
-        sensor.wait(timeout=20)
+        assert sensor.wait(timeout=20) == 0, sensor.stderr.read().decode()
+        assert b"Traceback" not in sensor.stderr.read()
+    finally:
+        if sensor.poll() is None:
+            sensor.kill()
+            sensor.wait(timeout=20)
         pair.b.close()
         pair.a.close()
 
