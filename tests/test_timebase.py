@@ -92,7 +92,13 @@ def sim_and_example_sensor(pair, *sensor_args: str):
         for p in (sensor, sim):
             if p is not None and p.poll() is None:
                 p.terminate()
-                p.wait(timeout=20)
+                try:
+                    p.wait(timeout=20)
+                except subprocess.TimeoutExpired:   # killed, not left running beside the next tests
+                    p.kill()
+                    p.wait(timeout=20)
+                    pytest.fail(f"{p.args[1:4]} not stopped 20 s after SIGTERM: "
+                                f"{p.stderr.read().decode(errors='replace')[-2000:]}")
 
 
 @pytest.mark.slow
