@@ -80,6 +80,18 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.beacon and args.frame != "world":
         ap.error("--beacon gives world-frame bearings (drop --frame body)")
+    # Ctrl-C or SIGTERM sets ``done`` from whichever thread the kernel hands it to (Zenoh's
+    # own threads among them): a main thread asleep in done.wait() would never see it else
+    done = threading.Event()
+    previous = stop_on_signals(done)
+    try:
+        return publish_until(args, done)
+    finally:
+        restore_signals(previous)
+
+
+def publish_until(args: argparse.Namespace, done: threading.Event) -> int:
+    """Publish bearings as ``args`` say until ``done`` is set (or ``--count`` reached)."""
     try:
         s = session(*args.connect)
     except RobustlocError as exc:   # a bad locator, a port Zenoh cannot reach: one line
@@ -89,7 +101,6 @@ def main(argv: list[str] | None = None) -> int:
     # (restarted mid-step) or cut off gets back those taken meanwhile, and counts any it missed
     pub = declare_bearing_publisher(s, keys.bearing(args.prefix, args.vehicle))
     sent = [0]
-    done = threading.Event()
     rng = random.Random()
 
     def publish(azimuth: float) -> None:
@@ -129,9 +140,6 @@ def main(argv: list[str] | None = None) -> int:
                 looked["at"] = here
             looked["last"] = here
 
-    # Ctrl-C or SIGTERM sets ``done`` from whichever thread the kernel hands it to (Zenoh's
-    # own threads among them): a main thread asleep in done.wait() would never see it else
-    previous = stop_on_signals(done)
     try:
         if args.beacon:
             sub = s.declare_subscriber(keys.mavlink_out(args.prefix, args.vehicle), on_mavlink)
@@ -146,7 +154,6 @@ def main(argv: list[str] | None = None) -> int:
                 publish(read_sensor())
                 done.wait(1.0 / args.rate)
     finally:
-        restore_signals(previous)
         s.close()
     return 0
 
