@@ -1,5 +1,6 @@
 """What the service watches for its health besides the worker, each owned by
-:class:`~robustloc.service.daemon.Service` with the state it alone uses:
+:class:`~robustloc.service.daemon.Service` with the state it alone uses, and the line an
+operator reads while a vehicle is not heard from (:func:`waiting_line`):
 
 - :class:`OtherServices`: one service per prefix; another one's liveliness token found at
   the start refuses it, one that appears later withholds every command while it stays;
@@ -152,3 +153,31 @@ class LinkTrouble:
                           f"and none of its last {asked} commands was acknowledged: an autopilot that signs drops "
                           "unsigned commands; give the service the vehicle's key (signing_key)")
         return out
+
+
+def waiting_line(waiting: list[int], signing: dict[int, str], vehicles: dict[int, dict], prefix: str,
+                 zenoh_where: str, info: Any) -> str:
+    """The operator's line while ``waiting`` (vehicles with no live link) are not heard from
+    (``Service.waiting_report``): the keys their heartbeat is awaited on, what their frames
+    say instead (``vehicles``: service/state's entries), ``signing``'s trouble, where the
+    session listens and connects (``zenoh_where``), its peers and routers (``info``)."""
+    others = "".join(f" (frames of system {', '.join(map(str, vehicles[v]['other_systems']))} come on vehicle "
+                     f"{v}'s key: is its SYSID_THISMAV {v}?)" for v in waiting
+                     if vehicles.get(v, {}).get("other_systems"))
+    others += "".join(f" (frames of component {', '.join(map(str, vehicles[v]['other_components']))} of system "
+                      f"{v} come, none of them its autopilot's)" for v in waiting
+                      if vehicles.get(v, {}).get("other_components"))
+    others += "".join(f" (component {c} of system {v} heartbeats as an autopilot: autopilot_component = {c} "
+                      "if it is the vehicle's)"
+                      for v in waiting for c in vehicles.get(v, {}).get("other_autopilots", ()))
+    others += "".join(f" (vehicle {v}'s heartbeat says {vehicles[v]['not_rover']}: the service drives ArduPilot "
+                      "Rovers only)" for v in waiting if vehicles.get(v, {}).get("not_rover"))
+    others += "".join(f" (vehicle {v} lost: its last heartbeat {vehicles[v]['heartbeat_age']:.0f} s ago; "
+                      "nothing is sent to it until it is heard again)" for v in waiting
+                      if vehicles.get(v, {}).get("link") == Link.LOST
+                      and vehicles[v].get("heartbeat_age") is not None)
+    others += "".join(f" ({signing[v].removeprefix(f'vehicle {v}: ')})" for v in waiting if v in signing)
+    return (f"waiting for the heartbeat of vehicle{'s' if len(waiting) > 1 else ''} "
+            f"{', '.join(map(str, waiting))} on {', '.join(keys.mavlink_out(prefix, v) for v in waiting)}{others}; "
+            f"zenoh {zenoh_where}; connected to {len(info.peers_zid())} peer(s), "
+            f"{len(info.routers_zid())} router(s)")

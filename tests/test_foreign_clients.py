@@ -446,7 +446,7 @@ def test_only_the_canonical_bearing_key_is_a_vehicles_key(tmp_path):
             reasons = [r.reason for r in list(svc.core.rejections)]
             for key in odd:
                 assert any(r.startswith(f"bearing on {key[:80]!r}: not a vehicle's bearing key") for r in reasons), key
-            assert all(p.is_alive() for p in svc._pumps)
+            assert all(p.is_alive() for p in svc.bearing_pump._pumps)
             assert "vehicle 2 published on vehicle 1's key" in reasons
             assert not any("unknown vehicle" in r for r in reasons)
             assert [e.payload["seq"] for e in svc.journal.events(("bearing",))] == [10]
