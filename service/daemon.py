@@ -61,7 +61,8 @@ from robustloc.bridges.tlog import TlogWriter
 from robustloc.bridges.zenoh_session import ZenohSettings, describe, make_config, open_session
 from robustloc.errors import InputError, shown
 from robustloc.service.api import health_now, unread_refusal
-from robustloc.service.bearing_pump import BEARING_CHANNEL, BEARING_SOURCES, BEARINGS_END_POLL, BearingPump  # noqa: F401 - re-exported
+from robustloc.service.bearing_pump import (  # noqa: F401 - the constants re-exported
+    BEARING_CHANNEL, BEARING_SOURCES, BEARINGS_END_POLL, BearingPump)
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
 from robustloc.service.heap import pin_mmap_threshold
@@ -80,7 +81,7 @@ from robustloc.service.snapshots import LatestSamples, Snapshots
 from robustloc.service.watches import LinkTrouble, OtherServices, waiting_line
 from robustloc.service.worker import WATCHDOG, CommandOrder, Inputs, Requests, Watchdog
 from robustloc.service.vehicle_links import VehicleLinks
-from robustloc.service.worker_loop import SNAPSHOT_AGE, WORKER_TICK, WorkerLoop  # noqa: F401 - re-exported
+from robustloc.service.worker_loop import SNAPSHOT_AGE, WORKER_TICK, WorkerLoop  # noqa: F401 - the constants re-exported
 
 log = logging.getLogger(__name__)
 

@@ -22,7 +22,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from robustloc.bridges.autopilot import GUIDED
@@ -238,6 +238,19 @@ class RestoreProgress:
         return time.monotonic() - self.started
 
 
+@dataclass
+class _Replayed:
+    """What a restore's replay carries from one journaled event to the next."""
+    plan_from: dict[str, list[float]] = field(default_factory=dict)   # planning inputs of the last update ...
+    planned: set[int] = field(default_factory=set)                    # ... and the vehicles planned after it
+    completing: list[VehicleState] = field(default_factory=list)      # vehicles whose step the next update completes
+    completed: list[VehicleState] = field(default_factory=list)       # ... and those the last update completed
+    last_plans: dict[int, dict[str, Any]] = field(default_factory=dict)   # vehicle -> its last journaled plan
+    #: vehicle -> the telemetry samples (t s, x, y) journaled: those its updates were planned
+    #: from and those of a takeover (:meth:`VehicleState.takeover_fact`), in journal order
+    samples: dict[str, deque] = field(default_factory=dict)
+
+
 class Recovery:
     """Restore and replan (mixed into ServiceCore; uses its journal, estimator, vehicles,
     config, mission state and :meth:`ServiceCore._decide`)."""
@@ -262,115 +275,142 @@ class Recovery:
                                          self.journal.path)
         self._build_from(journaled_estimator_config(self.journal.events(("config",)), asked,
                                                     where=f"journal {self.journal.path}"))
-        plan_from: dict[str, list[float]] = {}   # planning inputs of the last update ...
-        planned: set[int] = set()                # ... and the vehicles planned after it
-        completing: list[VehicleState] = []      # vehicles whose step the next update completes
-        completed: list[VehicleState] = []       # ... and those the last update completed
-        last_plans: dict[int, dict[str, Any]] = {}   # vehicle -> its last journaled plan
-        #: vehicle -> the telemetry samples (t s, x, y) journaled: those its updates were planned
-        #: from and those of a takeover (:meth:`VehicleState.takeover_fact`), in journal order
-        samples: dict[str, deque] = {}
+        replayed = _Replayed()
         for ev in self.journal.events():
             progress(self.restored_events)   # the events replayed before this one
             self.restored_events += 1
-            p = ev.payload
-            if ev.kind == "config":
-                if "config" not in p:   # a change refused when it was asked for: never applied
-                    continue
-                try:   # keys of another version (not runtime settings now) are left out
-                    known = {k: v for k, v in p["config"].items() if k in RUNTIME_KEYS and k not in VIEW_KEYS}
-                    if known:
-                        self.config = self.config.with_changes(known, runtime_only=True)
-                except ConfigError as exc:   # refused now (tighter bounds): counted, the rest goes on
-                    self.counters["restore.config_refused"] += 1
-                    self.reject("config", f"journaled config #{ev.seq} refused on restore: {exc}", publish=False)
-                continue
-            if ev.kind == "control":
-                vs = self.vehicles.get(ev.vehicle)
-                if vs is not None and "link" in p:
-                    self._restore_link(vs, p)
-                elif vs is not None:
-                    was = vs.control
-                    if Control.OPERATOR in (was, p["control"]):   # the state it is in is an operator's
-                        vs.left_as, vs.own_change, vs.journaled_link, vs.left_heard = None, None, None, False
-                        # a takeover is made on what was heard (its link was back) and a hand-back
-                        # while it is lost is followed by its own ``lost`` (OwnChanges.journal_lost)
-                        vs.lost_at_restart = False
-                    if p["control"] == Control.OPERATOR:
-                        self._restore_takeover(vs, ev, samples.setdefault(str(vs.vehicle),
-                                                                          deque(maxlen=ANCHOR_SAMPLES)))
-                    elif was == Control.OPERATOR:   # handed back by a resume: as live
-                        vs.handed_back()
-                    else:   # a held vehicle's start or resume: count afresh, as live
-                        vs.blind_moves = 0
-                continue
-            if ev.kind == "mission":
-                self.mission, self.mission_reason = Mission(p["state"]), p.get("reason", "")
-                continue
-            if ev.kind == "origin":
-                self._restore_origin(ev)
-                continue
-            v = ev.vehicle
-            vs = self.vehicles.get(v) if v is not None else None
-            if ev.kind == "plan" and vs is not None:
-                vs.target, vs.heading = tuple(p["target"][:2]), p["heading"]
-                self._sent(vs, vs.target)
-                vs.phase, vs.plan_time = Phase.MOVING, float(p["time"])
-                vs.count_plan()
-                last_plans[v] = p   # made a Plan once, after the replay: only the last is kept
-                planned.add(v)
-                continue
-            if ev.kind == "target" and vs is not None:   # the service's own, sent with no plan
-                self._sent(vs, tuple(p["target"][:2]))
-                continue
-            try:
-                snap = apply_event(self.est, ev)
-            except InputError as exc:
-                log.warning("journal event %d refused on restore: %s", ev.seq, exc)
-                continue
-            if snap is not None:
-                self.snapshot, self.snapshot_wall = snap, ev.wall
-            if ev.kind == "update":
-                plan_from, planned = p.get("plan_from", {}), set()
-                for key, sample in plan_from.items():
-                    samples.setdefault(key, deque(maxlen=ANCHOR_SAMPLES)).append(sample)
-                completed, completing = completing, []
-            if vs is None:
-                continue
-            if ev.kind == "vehicle":
-                vs.registered = True
-                vs.start_poses(p["time"], p["start"][:2], self.history)
-            elif ev.kind == "odometry":
-                vs.add_pose(p["time"], p["belief"])
-            elif ev.kind == "bearing":
-                vs.bearings_used += 1
-                vs.last_bearing_time = max(vs.last_bearing_time, p["time"])
-                key = bearing_key(p.get("sensor", "goniometer"), p.get("seq", 0), p["time"], p["azimuth_raw"])
-                vs.remember(key, p["azimuth_raw"], p["time"], self.config.reorder_window)
-                if p.get("completes_step"):
-                    vs.steps += 1
-                    vs.phase, vs.target, vs.plan_time = Phase.IDLE, None, None
-                    completing.append(vs)
+            self._replay_event(ev, replayed)
         progress.finished(self.restored_events)
+        self._after_replay(replayed)
+        self._restored(asked, progress)
+
+    def _replay_event(self, ev: Any, replayed: "_Replayed") -> None:
+        """One journaled event, in journal order: a config change, a change of control, the
+        mission's state, an origin, a plan or a target; any other goes to the estimator
+        (:func:`apply_event`) and then to its vehicle's state (:meth:`_replay_estimated`)."""
+        p = ev.payload
+        if ev.kind == "config":
+            self._replay_config(ev)
+            return
+        if ev.kind == "control":
+            self._replay_control(ev, replayed.samples)
+            return
+        if ev.kind == "mission":
+            self.mission, self.mission_reason = Mission(p["state"]), p.get("reason", "")
+            return
+        if ev.kind == "origin":
+            self._restore_origin(ev)
+            return
+        v = ev.vehicle
+        vs = self.vehicles.get(v) if v is not None else None
+        if ev.kind == "plan" and vs is not None:
+            vs.target, vs.heading = tuple(p["target"][:2]), p["heading"]
+            self._sent(vs, vs.target)
+            vs.phase, vs.plan_time = Phase.MOVING, float(p["time"])
+            vs.count_plan()
+            replayed.last_plans[v] = p   # made a Plan once, after the replay: only the last is kept
+            replayed.planned.add(v)
+            return
+        if ev.kind == "target" and vs is not None:   # the service's own, sent with no plan
+            self._sent(vs, tuple(p["target"][:2]))
+            return
+        try:
+            snap = apply_event(self.est, ev)
+        except InputError as exc:
+            log.warning("journal event %d refused on restore: %s", ev.seq, exc)
+            return
+        if snap is not None:
+            self.snapshot, self.snapshot_wall = snap, ev.wall
+        if ev.kind == "update":
+            replayed.plan_from, replayed.planned = p.get("plan_from", {}), set()
+            for key, sample in replayed.plan_from.items():
+                replayed.samples.setdefault(key, deque(maxlen=ANCHOR_SAMPLES)).append(sample)
+            replayed.completed, replayed.completing = replayed.completing, []
+        if vs is None:
+            return
+        self._replay_estimated(ev, vs, replayed.completing)
+
+    def _replay_config(self, ev: Any) -> None:
+        """A journaled config change, applied as it was (its runtime settings of this version)."""
+        p = ev.payload
+        if "config" not in p:   # a change refused when it was asked for: never applied
+            return
+        try:   # keys of another version (not runtime settings now) are left out
+            known = {k: v for k, v in p["config"].items() if k in RUNTIME_KEYS and k not in VIEW_KEYS}
+            if known:
+                self.config = self.config.with_changes(known, runtime_only=True)
+        except ConfigError as exc:   # refused now (tighter bounds): counted, the rest goes on
+            self.counters["restore.config_refused"] += 1
+            self.reject("config", f"journaled config #{ev.seq} refused on restore: {exc}", publish=False)
+
+    def _replay_control(self, ev: Any, samples: dict[str, deque]) -> None:
+        """A journaled change of control (a takeover, a hand-back, a held vehicle's start or
+        resume) or link fact of its vehicle; ``samples``: the telemetry journaled so far."""
+        p = ev.payload
+        vs = self.vehicles.get(ev.vehicle)
+        if vs is not None and "link" in p:
+            self._restore_link(vs, p)
+        elif vs is not None:
+            was = vs.control
+            if Control.OPERATOR in (was, p["control"]):   # the state it is in is an operator's
+                vs.left_as, vs.own_change, vs.journaled_link, vs.left_heard = None, None, None, False
+                # a takeover is made on what was heard (its link was back) and a hand-back
+                # while it is lost is followed by its own ``lost`` (OwnChanges.journal_lost)
+                vs.lost_at_restart = False
+            if p["control"] == Control.OPERATOR:
+                self._restore_takeover(vs, ev, samples.setdefault(str(vs.vehicle),
+                                                                  deque(maxlen=ANCHOR_SAMPLES)))
+            elif was == Control.OPERATOR:   # handed back by a resume: as live
+                vs.handed_back()
+            else:   # a held vehicle's start or resume: count afresh, as live
+                vs.blind_moves = 0
+
+    def _replay_estimated(self, ev: Any, vs: VehicleState, completing: list[VehicleState]) -> None:
+        """What an event the estimator took (its vehicle's first pose, odometry, a bearing)
+        leaves in ``vs``; a bearing that completed a step joins ``completing``."""
+        p = ev.payload
+        if ev.kind == "vehicle":
+            vs.registered = True
+            vs.start_poses(p["time"], p["start"][:2], self.history)
+        elif ev.kind == "odometry":
+            vs.add_pose(p["time"], p["belief"])
+        elif ev.kind == "bearing":
+            vs.bearings_used += 1
+            vs.last_bearing_time = max(vs.last_bearing_time, p["time"])
+            key = bearing_key(p.get("sensor", "goniometer"), p.get("seq", 0), p["time"], p["azimuth_raw"])
+            vs.remember(key, p["azimuth_raw"], p["time"], self.config.reorder_window)
+            if p.get("completes_step"):
+                vs.steps += 1
+                vs.phase, vs.target, vs.plan_time = Phase.IDLE, None, None
+                completing.append(vs)
+
+    def _after_replay(self, replayed: "_Replayed") -> None:
+        """Once every event is in: each vehicle's anchors and last plan, the vehicles done,
+        the plans the journal lacks recomputed (:meth:`_replan`), and what a get on estimate
+        and plan answers, as before the restart."""
         for vs in self.vehicles.values():
             # where each vehicle was known to be over the reorder window: what a late bearing, and
             # one between then and its first live sample, is placed from, by the rule of a gap
             # of its telemetry (BearingIntake._placement)
-            vs.anchors = restart_anchors(vs, samples.get(str(vs.vehicle), ()), self.config.reorder_window)
-        for v, p in last_plans.items():
+            vs.anchors = restart_anchors(vs, replayed.samples.get(str(vs.vehicle), ()), self.config.reorder_window)
+        for v, p in replayed.last_plans.items():
             self.last_plan[v] = Plan.from_dict(p)
         for vs in self.vehicles.values():
             if self.config.max_steps and vs.steps >= self.config.max_steps and vs.phase != Phase.OUT:
                 vs.phase = Phase.DONE
         restored = dict(self.last_plan)
-        if plan_from and not planned:
-            self._replan(plan_from, completed)
+        if replayed.plan_from and not replayed.planned:
+            self._replan(replayed.plan_from, replayed.completed)
         # what a get on estimate and plan answers, as before the restart (a replanned plan is published by _replan)
         if self.snapshot is not None:
             self.publish_estimate()
         for v, plan in restored.items():
             if self.last_plan.get(v) is plan:
                 self.out.publish("plan", plan.to_bytes())
+
+    def _restored(self, asked: ServiceConfig, progress: RestoreProgress) -> None:
+        """The restore's end: the settings the journal overrides said and journaled, a line
+        for the log, and one for each vehicle still its operator's."""
         self.overridden = overridden_settings(asked, self.config)
         for key, (was, now) in self.overridden.items():
             log.info("restore: the journal's %s %s overrides %s", key, now, was)
