@@ -251,7 +251,7 @@ class ServiceApi:
             self.est.range_floor(self.est.pose(vs.vehicle))
         t0 = time.thread_time()
         try:
-            self.plan(vs, config=new, rng=np.random.default_rng(0))
+            self.decisions.plan(vs, config=new, rng=np.random.default_rng(0))
         except (MemoryError, ArithmeticError, ValueError, RobustlocError) as exc:
             raise ConfigError(f"cannot apply: the planner fails with it ({type(exc).__name__}: {exc})") from exc
         cpu = time.thread_time() - t0

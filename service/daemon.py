@@ -81,7 +81,7 @@ from robustloc.service.snapshots import LatestSamples, Snapshots
 from robustloc.service.watches import LinkTrouble, OtherServices, waiting_line
 from robustloc.service.worker import WATCHDOG, CommandOrder, Inputs, Requests, Watchdog
 from robustloc.service.vehicle_links import VehicleLinks
-from robustloc.service.worker_loop import SNAPSHOT_AGE, WORKER_TICK, WorkerLoop  # noqa: F401 - the constants re-exported
+from robustloc.service.worker_loop import SNAPSHOT_AGE, WORKER_TICK, WorkerLoop  # noqa: F401 - re-exported
 
 log = logging.getLogger(__name__)
 
@@ -192,7 +192,6 @@ class Service:
         #: the vehicles' MAVLink links and their tlogs (opened by start())
         self.vehicle_links = VehicleLinks(config, self.inputs, self.order, self.tlog_dir)
         self._heard = self.vehicle_links._heard   # (vehicle -> monotonic s its autopilot's heartbeat arrived)
-        self._on_mavlink = self.vehicle_links._on_mavlink
         #: the state and health snapshots reads are answered from (refreshed by the worker)
         self.snapshots = Snapshots()
         self.core: ServiceCore | None = None

@@ -240,7 +240,7 @@ class BearingIntake:
         for wall, b in sorted(vs.held, key=lambda wb: wb[1].time):
             if b.time <= vs.telemetry_time + 1e-9 or force:
                 self._stage(vs, b)
-            elif now - wall > wait and not self.input_behind and not self._undecoded_before(vs, wall + wait, now):
+            elif now - wall > wait and not self.input_behind and not self.waits.undecoded_before(vs, wall + wait, now):
                 # still ahead of the telemetry: staged, it would put the vehicle's newest pose
                 # (the association point of every sensor of the vehicle) at a time no sample
                 # has reached, so its other bearings would go onto that stale pose or be refused

@@ -77,7 +77,7 @@ class RebootWatch:
         confirmed, :meth:`clock_back`); without, at once (a sample in order came: its clock went
         on). Not a reboot, the change is its operator's, as any the service did not make."""
         reason, wall, since = vs.boot_like
-        if now is not None and (vs.back_since is not None or self._core._waited(wall, now) <= max(
+        if now is not None and (vs.back_since is not None or self._core.waits.waited(wall, now) <= max(
                 BOOT_LIKE_WAIT, 2.0 * vs.telemetry_period())):
             return
         vs.boot_like = None

@@ -217,7 +217,7 @@ class DestinationWatch:
                 r.gate = None
                 core._retry_withheld(vs, now)
             return
-        if not r.shown and core._waited(r.own_wall, now) <= core.config.heartbeat_timeout:
+        if not r.shown and core.waits.waited(r.own_wall, now) <= core.config.heartbeat_timeout:
             core.counters["vehicle.target_report_before_own"] += 1
             return   # the service's first target may not have reached it yet
         ox, oy = r.own[-1]

@@ -254,7 +254,7 @@ class VehicleState:
     resume_pending: bool = False
     #: clock s its operator handed it back (live: :meth:`Handover.release`): its
     #: first plan waits for the frames of it that arrived before then to be taken
-    #: (:meth:`ServiceCore._drained_to_handback`); None: nothing to wait for (planned since, or restored)
+    #: (:meth:`InputWaits.drained_to_handback`); None: nothing to wait for (planned since, or restored)
     handback_at: float | None = None
     back_since: float | None = None  # arrival (clock s) of the first of the samples on a restarted clock
     #: a change the service did not make that looks like a boot (disarmed, out of GUIDED, in a
@@ -894,7 +894,7 @@ class VehicleControl:
         if not vs.clock_checked or self.input_behind or vs.catching_up:
             return   # until a telemetry sample in order (:meth:`handle_mavlink`); until caught up (also on its frames)
         if vs.own_change is not None:
-            if self._waited(vs.own_change[2], now) <= self.config.heartbeat_timeout:
+            if self.waits.waited(vs.own_change[2], now) <= self.config.heartbeat_timeout:
                 return   # its own HOLD (or disarm) is on the way: the last heartbeat predates it
             vs.own_change = None   # no heartbeat showed it: lost on the way, or refused
             self.counters["vehicle.own_change_unseen"] += 1
@@ -910,7 +910,7 @@ class VehicleControl:
             return
         if vs.control != Control.SERVICE or self.mission != Mission.RUNNING or vs.phase == Phase.NO_BEARINGS:
             return   # an operator's, no mission, or held until a bearing comes
-        if vs.mode == GUIDED and not self._drained_to_handback(vs, now):
+        if vs.mode == GUIDED and not self.waits.drained_to_handback(vs, now):
             return   # armed next, after a target where it is: its newest sample once its frames from before are taken
         if now - vs.last_command_wall < self.config.command_retry:
             return
@@ -935,7 +935,7 @@ class VehicleControl:
         takes a GUIDED target while disarmed; this one is the service's (reported, it is its
         own) and holds it where it is. After a hand-back it waits, as the first plan does, for
         the frames of the vehicle from before it (:meth:`_configure`,
-        :meth:`ServiceCore._drained_to_handback`): a sample decoded late is no longer where it is."""
+        :meth:`InputWaits.drained_to_handback`): a sample decoded late is no longer where it is."""
         if (vs.target is not None and vs.phase in (Phase.MOVING, Phase.AWAITING_BEARING, Phase.COMPLETING)) \
                 or not vs.telemetry or (vs.steps == 0 and vs.reports.last is None):
             return   # its own target (the move, or at it: a target there would make it take another bearing)
@@ -974,7 +974,7 @@ class VehicleControl:
         elif vs.phase == Phase.AWAITING_BEARING:
             pass  # arrived: re-sending would make the vehicle take another bearing
         elif vs.phase == Phase.IDLE:
-            if not self._drained_to_handback(vs, now):
+            if not self.waits.drained_to_handback(vs, now):
                 # handed back with its frames from before still untaken: planned on the newest
                 # of them once they are (_retry_withheld on a sample, or the tick)
                 vs.resume_pending = True
@@ -1011,7 +1011,7 @@ class VehicleControl:
             self.own_changes.end_of_mission("service shutting down")
         if self._suppressed:       # the coalesced refusals' counts, before the outputs close
             self.publish_diagnostics()
-        self.say_gate_restarts(self.clock(), force=True)   # the restarts held back, if any
+        self.estimator_warnings.say_gate_restarts(self.clock(), force=True)   # the restarts held back, if any
 
     def _send_target(self, vs: VehicleState, now: float, resend: bool = False) -> None:
         if vs.link != Link.READY or vs.control != Control.SERVICE or self.mission != Mission.RUNNING:

@@ -16,7 +16,7 @@ from test_faults_reboot import Rovers
 
 from robustloc.bridges import keys
 from robustloc.graphs.variance import VARIANCE_TEST_ALPHA
-from robustloc.service import core as service_core
+from robustloc.service import estimator_warnings
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.sim.scenarios import load_scenario
@@ -53,7 +53,7 @@ def test_exact_bearings_are_less_noisy_than_told_on_health_and_said_once_a_minut
         for _ in range(5):
             rig.step(1)
         assert len(_residual_lines(caplog.records)) == 1   # within the interval: nothing more
-        rig.now += service_core.BEARING_RESIDUAL_WARNING_INTERVAL
+        rig.now += estimator_warnings.BEARING_RESIDUAL_WARNING_INTERVAL
         rig.step(1)
         assert len(_residual_lines(caplog.records)) == 2
     finally:

@@ -17,7 +17,7 @@ from test_faults_reboot import Rovers
 
 from robustloc.bridges.messages import Bearing
 
-from robustloc.service import core as service_core
+from robustloc.service import estimator_warnings
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.sim.scenarios import PRESETS
@@ -69,7 +69,7 @@ def test_an_outlier_stream_is_one_warning_a_minute_with_the_count_and_every_rest
         assert restarts >= 10, restarts
         lines = [r.getMessage() for r in _gate_lines(caplog.records)]
         assert len(lines) == 1 and _said(lines) == 1, lines
-        rig.now += service_core.GATE_WARNING_INTERVAL
+        rig.now += estimator_warnings.GATE_WARNING_INTERVAL
         rig.core.tick(rig.now)
         lines = [r.getMessage() for r in _gate_lines(caplog.records)]
         assert len(lines) == 2 and _said(lines) == restarts == rig.core.all_counters()["estimator.restarts"], lines
@@ -99,7 +99,7 @@ def test_a_sustained_outlier_stream_warns_of_the_gates_restarts_by_time_and_coun
     """The SITL rover streaming bearings, most of them wrong: the service's lines come at
     least GATE_WARNING_INTERVAL s apart (the last, held back, as it stops), some carry several
     restarts, and together they say every one the counter has."""
-    monkeypatch.setattr(service_core, "GATE_WARNING_INTERVAL", INTERVAL)
+    monkeypatch.setattr(estimator_warnings, "GATE_WARNING_INTERVAL", INTERVAL)
     caplog.set_level(logging.WARNING, logger="robustloc")
     pair = open_zenoh_pair()
     config = ServiceConfig(vehicles=(1,), max_steps=0, candidates=36, journal=str(tmp_path / "j.db"))

@@ -177,17 +177,17 @@ def test_a_valid_change_the_planner_cannot_run_is_rolled_back_and_journaled_as_r
     journaled and counted, and a restart does not apply it."""
     import json
 
-    import robustloc.service.core as core_module
+    import robustloc.service.decisions as decisions_module
     from robustloc.service import api
 
-    real = core_module.next_heading
+    real = decisions_module.next_heading
 
     def allocates(know, rule, rng):
         if rule.candidates > 1000:
             raise MemoryError("Unable to allocate 763. MiB for an array with shape (100000, 1000)")
         return real(know, rule, rng)
 
-    monkeypatch.setattr(core_module, "next_heading", allocates)
+    monkeypatch.setattr(decisions_module, "next_heading", allocates)
     core, journal = _core(tmp_path)
     try:
         reply = core.request("config", json.dumps({"candidates": 2000}).encode())
@@ -203,7 +203,7 @@ def test_a_valid_change_the_planner_cannot_run_is_rolled_back_and_journaled_as_r
     refused = [p for p in events if p.get("reason") == "refused"]
     assert [p["refused"] for p in refused] == [{"candidates": 2000}, {"candidates": 500}]
     assert all("config" not in p and "cannot apply" in p["error"] for p in refused)
-    monkeypatch.setattr(core_module, "next_heading", real)
+    monkeypatch.setattr(decisions_module, "next_heading", real)
     with Journal(tmp_path / "j.db") as j:   # a restart: the applied change stays, the refused ones never apply
         again = ServiceCore(ServiceConfig(vehicles=(1,), journal=str(tmp_path / "j.db"), autostart=False), j,
                             Outputs(), clock=lambda: 10.0)

@@ -163,7 +163,7 @@ def test_a_vehicle_handed_back_is_driven_on_from_where_its_operator_left_it(tmp_
             seen.append(exc)
         track = svc.core.est.tracks[1]   # what the assertions' messages say
         facts.update(steps=vs.steps, phase=vs.phase, samples=list(vs.telemetry)[-3:], track_last=track.last,
-                     pose_belief=vs.pose_belief(track.last), moved=svc.core._moved_since_pose(vs),
+                     pose_belief=vs.pose_belief(track.last), moved=svc.core.decisions.moved_since_pose(vs),
                      rover=tuple(sitl.state().believed[:2]), rover_time=sitl.rover.time_ms / 1e3)
 
     try:

@@ -14,7 +14,7 @@ from conftest import query_json, wait_until
 from test_service import Mission
 from robustloc.bridges import keys
 from robustloc.graphs.models import wrap_angle
-from robustloc.service import core as service_core
+from robustloc.service import decisions as service_decisions
 from robustloc.service.config import ServiceConfig
 from robustloc.service.daemon import Service
 from robustloc.service.journal import Journal
@@ -42,8 +42,8 @@ class FailingPlanner:
 
 
 def test_service_survives_a_planner_error_holds_the_fallback_and_goes_on(tmp_path, monkeypatch, caplog):
-    planner = FailingPlanner(service_core.next_heading)
-    monkeypatch.setattr(service_core, "next_heading", planner)
+    planner = FailingPlanner(service_decisions.next_heading)
+    monkeypatch.setattr(service_decisions, "next_heading", planner)
     health_key = keys.service_queryable("robustloc", "health")
     m = Mission(tmp_path, steps=12)
     try:
@@ -151,7 +151,7 @@ def test_a_fleets_plan_that_raises_the_projects_own_error_sends_the_fallback_and
     from robustloc.errors import InputError
 
     rig = Rovers(tmp_path, vehicles=(1, 2))
-    real = service_core.next_heading
+    real = service_decisions.next_heading
     failing = {"on": False}
 
     def planner(know, rule, rng=None):   # vehicle 2 starts at x = 0.2, vehicle 1 at 0.1
@@ -159,7 +159,7 @@ def test_a_fleets_plan_that_raises_the_projects_own_error_sends_the_fallback_and
             raise InputError("PlannerState.joint_cov must be finite")
         return real(know, rule, rng)
 
-    monkeypatch.setattr(service_core, "next_heading", planner)
+    monkeypatch.setattr(service_decisions, "next_heading", planner)
     try:
         for _ in range(5):
             rig.step(1)

@@ -79,6 +79,7 @@ class Owner:
         self.retried: list[int] = []
         self.watching = True
         self.handover = SimpleNamespace(take=self._took, by_station=self._took, watching=lambda vs: self.watching)
+        self.waits = SimpleNamespace(waited=self._waited)
 
     def _took(self, vs: VehicleState, reason: str) -> None:
         self.takeovers.append((vs.vehicle, reason))

@@ -61,14 +61,14 @@ def test_a_slow_mavlink_handler_leaves_every_get_answered_and_every_zenoh_link_u
     stop = threading.Event()
     try:
         with Service(config, session=pair.a) as svc:
-            on_mavlink = svc._on_mavlink
+            on_mavlink = svc.vehicle_links._on_mavlink
 
             def slow(vehicle, msg):   # the handler made slow by the test: every frame takes SLOW s
                 time.sleep(SLOW)
                 handled.append(msg.get_seq())
                 on_mavlink(vehicle, msg)
 
-            svc._on_mavlink = slow   # the link's callback looks it up for each frame
+            svc.vehicle_links._on_mavlink = slow   # the link's callback looks it up for each frame
             vehicle = MavlinkLink(pair.b, 1, side="vehicle", source_system=1, source_component=1)
             assert vehicle.wait_for_peer(10.0), "the service's link did not match the vehicle's"
             for s in (pair.b, client):   # the premise: each session has learnt of the service's queryables
@@ -220,7 +220,7 @@ def test_what_the_worker_leaves_queued_as_the_service_stops_is_counted_dropped(t
         svc.stop()
         late = vehicle.mav.local_position_ned_encode(100, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         svc.inputs.put(("mavlink", 1, late, False, 0.0))   # handed on after the worker stopped
-        svc._on_mavlink(1, late)   # delivered by a link's thread still running after the teardown
+        svc.vehicle_links._on_mavlink(1, late)   # delivered by a link's thread still running after the teardown
         vehicle.close()
     finally:
         pair.b.close()
