@@ -618,7 +618,7 @@ def test_in_a_fleet_the_others_are_not_planned_on_the_move_of_a_vehicle_its_oper
             know = knowledge_from_estimator(core.est, core.snapshot, 1, rule, step=core._step(),
                                             motion=sc.motion_noise, bearing_std=sc.bearing_std,
                                             model_sigma=sc.model_sigma, pending=pending,
-                                            moved=core._moved_since_pose(one))
+                                            moved=core.decisions.moved_since_pose(one))
             return next_heading(know, rule)
 
         alone, beside = decision([]), decision([two.target])

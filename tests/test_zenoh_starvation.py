@@ -264,7 +264,7 @@ def test_an_input_handed_on_as_the_worker_ends_is_in_its_last_drain_or_counted_d
     assert checked.wait(10), "the handing thread did not check"
     left: list = []
 
-    def end_worker() -> None:   # what Service._work's end does: the watchdog ends, then _drop_left
+    def end_worker() -> None:   # what WorkerLoop.run's end does: the watchdog ends, then _drop_left
         ended.set()
         left.extend(inputs.drain())
 
