@@ -9,6 +9,11 @@ send through. Its parts, one module each:
 - :mod:`~robustloc.service.vehicles`: the link and mission state machines;
 - :mod:`~robustloc.service.recovery`: restore and replan from the journal;
 - :mod:`~robustloc.service.api`: the queryables;
+- :mod:`~robustloc.service.waits`, :mod:`~robustloc.service.plan_gate`,
+  :mod:`~robustloc.service.decisions`, :mod:`~robustloc.service.estimator_warnings`
+  (composed: ``waits``, ``plan_gate``, ``decisions``, ``estimator_warnings``): how long an
+  input was waited for net of the backlogs, who is planned now, the decision rule's call
+  for a vehicle, the estimator's warnings;
 - here: the step itself (:meth:`ServiceCore.flush`: journal, update, decide, command)
   and the clock (:meth:`ServiceCore.tick`).
 
@@ -144,7 +149,7 @@ class ServiceCore(BearingIntake, VehicleControl, Recovery, ServiceApi):
         self.closing = False        # shutting down: a held round is journaled, nothing planned
         self.bearing_keys = PayloadKeys(config.bearing_key, config.vehicles) if config.bearing_key else None
         #: vehicle -> why its latest plan failed (the planner raised; the fallback heading was
-        #: sent), until a plan of it works again: health's reason (:meth:`decision`)
+        #: sent), until a plan of it works again: health's reason (:meth:`Decisions.decision`)
         self.plan_failed: dict[int, str] = {}
         with gate_restarts_counted():   # the journal's own, warned of when they were made
             self._restore()
