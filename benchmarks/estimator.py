@@ -106,7 +106,7 @@ class NativeDrive:
         self.k += 1
         self.t += 1.0
         prev, key = pose_key(1, self.k - 1), pose_key(1, self.k)
-        d = 0.01 * np.array([math.cos(a), math.sin(a)])
+        d = self.motion.mean_step(0.01 * np.array([math.cos(a), math.sin(a)]))   # the odometry factor's mean
         q = np.asarray(self.motion.step_covariance(a, 0.01), dtype=float)
         new = gtsam.Pose2(self.pose.x() + d[0], self.pose.y() + d[1], a)
         rel = self.pose.between(new)

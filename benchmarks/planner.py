@@ -145,7 +145,7 @@ def posterior_floor(know, candidates: int = 360):
     sx, sy = (float(v) for v in know.source)
     cx, cy = (float(v) for v in know.current)
     r, vm = know.step, know.bearing_std ** 2
-    vr, vt = (r * know.motion.step_rel_std) ** 2, (r * know.motion.heading_std) ** 2
+    vr, vt = (r * know.motion.along_rel_std) ** 2, (r * know.motion.cross_rel_std) ** 2
 
     def floor() -> int:
         c, sn = np.cos(a), np.sin(a)

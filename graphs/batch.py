@@ -329,14 +329,17 @@ def _start_pose(track) -> np.ndarray:
     return np.asarray(getattr(track, "start", track.poses[0]), dtype=float)
 
 
-def dead_reckoning(track) -> np.ndarray:
-    """(N, 3) poses of a vehicle track from its start and commanded odometry."""
+def dead_reckoning(track, motion=None) -> np.ndarray:
+    """(N, 3) poses of a vehicle track from its start and commanded odometry: with a
+    ``motion`` model, its true steps' mean (``MotionNoise.mean_step``, the odometry
+    factors' mean), else the commanded steps."""
     start = _start_pose(track)
     out = np.empty((len(track.steps) + 1, 3))
     out[0] = start
     if track.steps:
         d = np.array([s[0] for s in track.steps], dtype=float)
-        out[1:, :2] = start[:2] + np.cumsum(d, axis=0)
+        cum = np.cumsum(d, axis=0)
+        out[1:, :2] = start[:2] + (cum if motion is None else motion.mean_step(cum))
         out[1:, 2] = [s[1] for s in track.steps]
     return out
 
@@ -411,7 +414,7 @@ def batch_optimum(est, starts: int = 3, max_iterations: int = 200, gate: bool = 
     if len(rows) < 2:
         raise ObservabilityError(f"the source needs at least two bearings, got {len(rows)}")
     loss, k = getattr(c, "robust_loss", "none"), float(getattr(c, "robust_k", 3.0))
-    dr = {v: dead_reckoning(tr) for v, tr in est.tracks.items()}
+    dr = {v: dead_reckoning(tr, c.motion) for v, tr in est.tracks.items()}
 
     def build(keep: np.ndarray) -> gtsam.NonlinearFactorGraph:
         return records_graph(est, keep, loss, k)

@@ -331,8 +331,8 @@ def step_covariances(positions, motion: MotionNoise) -> np.ndarray:
         d = np.diff(u, axis=0)
         a = np.arctan2(d[:, 1], d[:, 0])
         q = np.empty((u.shape[0], 2, 2))
-        kernel.steps(np.cos(a), np.sin(a), np.hypot(d[:, 0], d[:, 1]), float(motion.step_rel_std),
-                     float(motion.heading_std), q)
+        kernel.steps(np.cos(a), np.sin(a), np.hypot(d[:, 0], d[:, 1]), float(motion.along_rel_std),
+                     float(motion.cross_rel_std), q)
         return q
     q = np.zeros((u.shape[0], 2, 2))
     if u.shape[0] > 1:

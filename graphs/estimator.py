@@ -342,7 +342,7 @@ class GraphEstimator(GraphEstimatorRecovery, EstimatorBase):
         hstd = c.odometry_heading_std
         cov = floored_odometry_covariance(c.motion, d, hstd)     # the factor's, and the walk's step
         f = odometry_factor(a, b, d, heading, c.motion, hstd, covariance=cov)
-        self._walks[vehicle].add_step(d, cov[:2, :2])
+        self._walks[vehicle].add_step(c.motion.mean_step(d), cov[:2, :2])   # the factor's mean step
         self._pending.append((f, ("odometry",)))
         x, y, th = self.tracks[vehicle].poses[index].tolist()
         self._values.insert(b, gtsam.Pose2(x, y, th))

@@ -164,9 +164,10 @@ def floored_odometry_covariance(motion: MotionNoise, displacement: np.ndarray, h
 def odometry_factor(key_a: int, key_b: int, displacement, heading: float, motion: MotionNoise,
                     heading_std: float, min_step: float = 1e-9, covariance: np.ndarray | None = None
                     ) -> gtsam.CustomFactor:
-    """Motion step ``u_b = u_a + d`` (eq. 11) with covariance from the motion model.
+    """Motion step ``u_b = u_a + sinc(b) d`` (eq. 11 with the true step's mean,
+    ``MotionNoise.mean_step``) with covariance from the motion model.
 
-    ``displacement``: world-frame (north, east) metres; ``heading``: robot heading after
+    ``displacement``: the commanded (believed) step, world-frame (north, east) metres; ``heading``: robot heading after
     the step (rad); ``heading_std``: std of that heading (rad). A step shorter than
     ``min_step`` has no direction and is refused (the motion covariance is singular).
     ``covariance``: :func:`floored_odometry_covariance` of these arguments, when the
@@ -182,7 +183,7 @@ def odometry_factor(key_a: int, key_b: int, displacement, heading: float, motion
     cov = floored_odometry_covariance(motion, d, heading_std) if covariance is None else covariance
     noise = gtsam.noiseModel.Gaussian.Covariance(cov)
     h = float(wrap_angle(heading))
-    dd = (d0, d1)       # Python floats: the same subtractions as numpy's scalars, without their overhead
+    dd = motion.mean_step((d0, d1))   # Python floats: the same subtractions as numpy's scalars, without their overhead
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
         return odometry_error(values.atPose2(key_a), values.atPose2(key_b), dd, h, jacobians)

@@ -411,7 +411,7 @@ class GraphEstimatorRecovery:
         if index > 0:
             rows = tr.steps.rows[:index]
             d = np.ascontiguousarray(rows[:, :2])
-            pose[:2] = start[:2] + d.sum(axis=0)
+            pose[:2] = start[:2] + c.motion.mean_step(d.sum(axis=0))    # the odometry factors' mean steps
             pose[2] = float(rows[-1, 2])
             q = c.motion.step_covariance(np.arctan2(d[:, 1], d[:, 0]), np.hypot(d[:, 0], d[:, 1]))
             cov[:2, :2] += q.sum(axis=0)

@@ -41,6 +41,38 @@ def uniform_std(bound: float) -> float:
     return float(bound) / SQRT3
 
 
+#: below this heading bound (rad) the moments of cos e and sin e come from their Taylor
+#: series (through b^14), which the closed forms lose to cancellation (1 - sin(2b)/(2b)
+#: at b = 1e-5 keeps 6 digits); at 0.25 rad the two agree to 1e-12 relative
+_SERIES_BELOW = 0.25
+#: Var(cos e) = (1 + sinc 2b)/2 - sinc^2 b and (1 - E cos 2e)/2 = (1 - sinc 2b)/2, for e
+#: uniform on [-b, b], as series in b^2 (the coefficients of b^0, b^2, ..., b^14)
+_VAR_COS_SERIES = (0.0, 0.0, 1 / 45, -1 / 315, 1 / 4725, -4 / 467775, 2 / 8513505, -1 / 212837625)
+_MEAN_SIN2_SERIES = (0.0, 1 / 3, -1 / 15, 2 / 315, -1 / 2835, 2 / 155925, -2 / 6081075, 4 / 638512875)
+
+
+def _series(coeffs, b: float) -> float:
+    b2, out = b * b, 0.0
+    for c in reversed(coeffs):
+        out = out * b2 + c
+    return out
+
+
+def uniform_heading_moments(b: float) -> tuple[float, float, float, float]:
+    """``(E cos e, E cos^2 e, Var cos e, E sin^2 e)`` of a heading error ``e`` uniform on
+    ``[-b, b]`` (rad): ``sinc b``, ``(1 + sinc 2b)/2``, ``(1 + sinc 2b)/2 - sinc^2 b`` and
+    ``(1 - sinc 2b)/2`` (``sinc x = sin(x)/x``; E sin e = E sin e cos e = 0)."""
+    b = abs(float(b))
+    if b == 0.0:
+        return 1.0, 1.0, 0.0, 0.0
+    sinc = math.sin(b) / b
+    if b < _SERIES_BELOW:
+        var_cos, sin2 = _series(_VAR_COS_SERIES, b), _series(_MEAN_SIN2_SERIES, b)
+        return sinc, 1.0 - sin2, var_cos, sin2
+    cos2 = (1.0 + math.sin(2.0 * b) / (2.0 * b)) / 2.0
+    return sinc, cos2, cos2 - sinc * sinc, 1.0 - cos2
+
+
 def motion_step(position, heading, step_length):
     """Eq. (11): ``u_{k+1} = u_k + r (cos a, sin a)``; heading absolute, world frame."""
     u = np.asarray(position, dtype=float)
@@ -107,7 +139,20 @@ class MotionNoise:
     """Bounded-uniform motion errors of one step (paper §3.3).
 
     ``step_rel_bound``: relative step-length error bound (0.01 = 1 %);
-    ``heading_bound``: absolute heading error bound, rad. Gaussian models use bound/sqrt(3).
+    ``heading_bound``: absolute heading error bound, rad.
+
+    A commanded (believed) step ``r (cos a, sin a)`` is in truth ``r (1 + eps) (cos(a + e),
+    sin(a + e))`` with ``eps`` and ``e`` uniform (:meth:`sample`). Its exact first two
+    moments, in the step's frame (along, across the track), with ``s`` the length error's
+    relative std and ``sinc x = sin(x)/x``:
+
+    - mean ``r sinc(b)`` along the track, 0 across (:attr:`mean_step_scale`, :meth:`mean_step`);
+    - variances ``r^2 ((1 + s^2)(1 + sinc 2b)/2 - sinc^2 b)`` along and
+      ``r^2 (1 + s^2)(1 - sinc 2b)/2`` across, uncorrelated (:attr:`along_rel_std`,
+      :attr:`cross_rel_std`).
+
+    To first order in ``b`` they are the paper's: mean ``r``, stds ``r s`` and ``r b/sqrt(3)``
+    (docs/estimator.md, how wide a heading error the odometry model holds).
     """
 
     step_rel_bound: float = 0.01
@@ -122,29 +167,63 @@ class MotionNoise:
     # computed once (read by every step covariance); the instance stays immutable
     @functools.cached_property
     def step_rel_std(self) -> float:
+        """Std of the step length's relative error, bound/sqrt(3)."""
         return uniform_std(self.step_rel_bound)
 
     @functools.cached_property
     def heading_std(self) -> float:
+        """Std of the heading error, bound/sqrt(3) rad (the heading after a step)."""
         return uniform_std(self.heading_bound)
+
+    @functools.cached_property
+    def _moments(self) -> tuple[float, float, float]:
+        """(sinc b, along-track variance, cross-track variance) of a unit step."""
+        sinc, cos2, var_cos, sin2 = uniform_heading_moments(self.heading_bound)
+        s2 = self.step_rel_std ** 2
+        # (1 + s^2) E cos^2 e - (E cos e)^2, written so that it is s^2 exactly at b = 0
+        return sinc, s2 * cos2 + var_cos, (1.0 + s2) * sin2
+
+    @property
+    def mean_step_scale(self) -> float:
+        """The true step's mean length over the commanded one: ``sinc(b)`` (1 at b = 0)."""
+        return self._moments[0]
+
+    @functools.cached_property
+    def along_rel_std(self) -> float:
+        """Along-track std of the true step about its mean, per metre of commanded step."""
+        return self.step_rel_std if self.heading_bound == 0.0 else math.sqrt(self._moments[1])
+
+    @functools.cached_property
+    def cross_rel_std(self) -> float:
+        """Cross-track std of the true step, per metre of commanded step."""
+        return math.sqrt(self._moments[2])
+
+    def mean_step(self, displacement):
+        """The true step's mean for a commanded (believed) ``displacement``: ``sinc(b) d``."""
+        k = self.mean_step_scale
+        if type(displacement) is tuple:
+            return tuple(k * float(x) for x in displacement)
+        return np.asarray(displacement, dtype=float) * k
 
     def step_covariance_terms(self, cos_a, sin_a, step_length, floor: float = 0.0):
         """Entries (q11, q12, q22) of :meth:`step_covariance` from cos/sin of the heading
         (arrays broadcast): ``var_r c^2 + var_t s^2``, ``(var_r - var_t) c s``,
-        ``var_r s^2 + var_t c^2`` with ``var_r = (r sigma_rel)^2``, ``var_t = (r sigma_a)^2``,
-        each at least ``floor`` (m^2; factors.floored_odometry_covariance)."""
-        var_r = (step_length * self.step_rel_std) ** 2
-        var_t = (step_length * self.heading_std) ** 2   # transverse: r^2 sigma_a^2
+        ``var_r s^2 + var_t c^2`` with ``var_r = (r along_rel_std)^2`` and
+        ``var_t = (r cross_rel_std)^2``, each at least ``floor`` (m^2;
+        factors.floored_odometry_covariance)."""
+        var_r = (step_length * self.along_rel_std) ** 2
+        var_t = (step_length * self.cross_rel_std) ** 2   # transverse
         if floor:
             var_r, var_t = np.maximum(var_r, floor), np.maximum(var_t, floor)
         cc, ss, cs = cos_a * cos_a, sin_a * sin_a, cos_a * sin_a
         return var_r * cc + var_t * ss, (var_r - var_t) * cs, var_r * ss + var_t * cc
 
     def step_covariance(self, heading, step_length):
-        """World-frame covariance ``Q`` of one displacement ``r (cos a, sin a)``.
+        """World-frame covariance ``Q`` of the true step for a commanded ``r (cos a, sin a)``.
 
-        ``Q = G diag(sigma_r^2, sigma_a^2) G^T`` with ``G = [[cos a, -r sin a], [sin a, r cos a]]``,
-        ``sigma_r = r * step_rel_std``. Broadcasts over ``heading``; shape ``(..., 2, 2)``.
+        ``Q = R diag(var_r, var_t) R^T``, ``R`` the rotation by ``a``, ``var_r = (r along_rel_std)^2``,
+        ``var_t = (r cross_rel_std)^2`` (the exact second moments about the mean step).
+        Broadcasts over ``heading``; shape ``(..., 2, 2)``.
         """
         if type(heading) is float and type(step_length) is float:
             # one step (an odometry step, the gate's steps since its joint): the same

@@ -497,8 +497,8 @@ def _kernel_terms(state: PlannerState, family: str) -> np.ndarray:
     cache = state.__dict__.get(key)
     if cache is not None:
         return cache
-    var_r = (state.step * state.motion.step_rel_std) ** 2
-    var_t = (state.step * state.motion.heading_std) ** 2
+    var_r = (state.step * state.motion.along_rel_std) ** 2     # MotionNoise.step_covariance_terms'
+    var_t = (state.step * state.motion.cross_rel_std) ** 2
     terms = [float(state.source[0]), float(state.source[1]), float(state.current[0]), float(state.current[1]),
              state.step, var_r, var_t]
     if family == "identification":
@@ -783,7 +783,7 @@ def leg_scores(state: PlannerState, headings, horizon: int, points, weights, pri
     if block > 1:
         step, var_m, q_step = block * step, var_m / block, state.step * math.sqrt(block)
     if _kernel is not None:      # the same recursion compiled (graphs/_plankernel.c), bit for bit
-        terms = np.array([(q_step * state.motion.step_rel_std) ** 2, (q_step * state.motion.heading_std) ** 2,
+        terms = np.array([(q_step * state.motion.along_rel_std) ** 2, (q_step * state.motion.cross_rel_std) ** 2,
                           step, var_m, floor])
         cos_a, sin_a = np.cos(a), np.sin(a)
         out = {}

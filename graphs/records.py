@@ -142,8 +142,8 @@ def model_floors(bearing_std: float, motion: MotionNoise, step: float,
     out = []
     if bearing_std < BEARING_STD_FLOOR:
         out.append(f"bearing std {bearing_std:.3g} rad modelled as {BEARING_STD_FLOOR:g} rad (BEARING_STD_FLOOR)")
-    for what, v, unit in (("step-length std", step * motion.step_rel_std, "m"),
-                          ("cross-track step std", step * motion.heading_std, "m"),
+    for what, v, unit in (("step-length std", step * motion.along_rel_std, "m"),
+                          ("cross-track step std", step * motion.cross_rel_std, "m"),
                           ("heading std", motion.heading_std, "rad")):
         if v < ODOMETRY_STD_FLOOR:
             out.append(f"{what} {v:.3g} {unit} modelled as {ODOMETRY_STD_FLOOR:g} {unit} per step (ODOMETRY_STD_FLOOR)")
@@ -378,9 +378,9 @@ class EstimatorBase:
         if r < 1e-9:
             raise InputError(f"zero-length step for vehicle {vehicle}: {r:.3g} m")
         h = math.atan2(d[1], d[0]) if heading is None else check_angle(heading, "heading")
-        tr.steps.append(d, h)
+        tr.steps.append(d, h)         # as reported: the commanded (believed) step
         x, y = tr.poses[-1][:2].tolist()
-        dx, dy = d.tolist()
+        dx, dy = self.config.motion.mean_step(tuple(d.tolist()))   # dead reckoning: the true step's mean
         tr.poses.append((x + dx, y + dy, h))
         self._on_odometry(vehicle, tr.last, d, h)
         return tr.last

@@ -269,7 +269,7 @@ def true_noise_bound(scn: Scenario, est, source, poses: dict) -> float:
         lmat[j, o + 1:o + 2 * k:2] = -(cross[v][:k] @ g[j])
         if body and k > 0:
             lmat[j, o + 2 * (k - 1) + 1] -= 1.0                # the heading of pose k is step k-1's
-    var = np.tile([motion.step_rel_std ** 2, motion.heading_std ** 2], col // 2)
+    var = np.tile([motion.along_rel_std ** 2, motion.cross_rel_std ** 2], col // 2)   # the exact moments
     c = scn.bearing_std ** 2 * np.eye(len(rows)) + (lmat * var) @ lmat.T
     try:
         info = g.T @ np.linalg.solve(c, g)
