@@ -76,6 +76,23 @@ def test_odometry_factor_covariance_from_motion_model():
     assert cov[2, 2] == pytest.approx(1e-6)
 
 
+def test_the_odometry_factor_holds_the_true_steps_mean():
+    """The factor's error is zero where the pose moved by the true step's mean
+    ``sinc(b) d`` (MotionNoise.mean_step), not by the commanded ``d``: at a 30 deg heading
+    bound the commanded step leaves a whitened along-track error of over 0.6 sigma."""
+    mn = MotionNoise(0.01, math.radians(30.0))
+    d = np.array([0.006, -0.008])
+    f = odometry_factor(1, 2, d, -0.9, mn, 1e-3)
+    a = gtsam.Pose2(0.3, -0.1, 0.2)
+    at_mean, at_commanded = gtsam.Values(), gtsam.Values()
+    for v, step in ((at_mean, mn.mean_step(d)), (at_commanded, d)):
+        v.insert(1, a)
+        v.insert(2, gtsam.Pose2(a.x() + step[0], a.y() + step[1], -0.9))
+    assert f.error(at_mean) < 1e-20
+    assert 2 * f.error(at_commanded) > 0.6 ** 2
+    assert mn.mean_step_scale == pytest.approx(math.sin(math.radians(30.0)) / math.radians(30.0), rel=1e-15)
+
+
 def test_odometry_factor_refuses_zero_and_nonfinite_steps():
     mn = MotionNoise()
     with pytest.raises(InputError):

@@ -63,15 +63,64 @@ def test_implicit_residual_zero_for_exact_bearing_and_jacobians(sx, sy, ux, uy):
     assert num_m == pytest.approx(jm, rel=1e-5, abs=1e-7)
 
 
-def test_step_covariance_matches_sampled_displacements():
-    noise = M.MotionNoise(0.05, math.radians(5.0))
-    rng = np.random.default_rng(3)
-    a0, r0 = 0.7, 2.0
-    d = np.array([M.motion_step([0, 0], a, r) for r, a in (noise.sample(rng, a0, r0) for _ in range(40000))])
-    emp = np.cov(d.T)
-    q = noise.step_covariance(a0, r0)
-    # first-order model vs bounded-uniform samples: within a few percent
-    assert np.allclose(emp, q, rtol=0.05, atol=1e-3 * np.abs(q).max())
+def _step_frame_draws(noise, rng, a0, r0, n):
+    """n true steps of ``noise.sample`` for the commanded ``r0 (cos a0, sin a0)``, in the
+    step's frame: (along, across) the commanded track."""
+    r, a = np.array([noise.sample(rng, a0, r0) for _ in range(n)]).T
+    return M.motion_step(np.zeros(2), a - a0, r)       # rotated by -a0: the step's frame
+
+
+def _z(x, expected_mean):
+    """z of a sample mean against its expectation (the sample's own standard error)."""
+    return (x.mean() - expected_mean) / (x.std(ddof=1) / math.sqrt(len(x)))
+
+
+def _z_var(x, y, expected):
+    """z of the sample covariance of (x, y) against ``expected``; its standard error from
+    the sample's fourth moments, sqrt(Var((x - mx)(y - my)) / n)."""
+    p = (x - x.mean()) * (y - y.mean())
+    return (p.mean() - expected) / (p.std(ddof=1) / math.sqrt(len(p)))
+
+
+@pytest.mark.parametrize("rel_bound,heading_deg", [(0.01, 10.0), (0.2, 30.0), (0.05, 45.0), (0.3, 90.0)])
+def test_the_step_moments_are_those_of_the_sampled_steps(rel_bound, heading_deg):
+    """MotionNoise's mean step and covariance against 60 000 draws of its own ``sample``:
+    every moment within 4.5 standard errors (a false alarm in about 7e-6 of streams per
+    moment), and the first-order model's mean and along-track variance rejected."""
+    noise = M.MotionNoise(rel_bound, math.radians(heading_deg))
+    rng = np.random.default_rng(20261218)
+    a0, r0, n = 0.7, 2.0, 60000
+    t = _step_frame_draws(noise, rng, a0, r0, n)
+    along, cross = t[:, 0], t[:, 1]
+    mean = noise.mean_step(r0 * np.array([math.cos(a0), math.sin(a0)]))
+    assert np.allclose(mean, noise.mean_step_scale * r0 * np.array([math.cos(a0), math.sin(a0)]), rtol=1e-15)
+    c, s = math.cos(a0), math.sin(a0)
+    q = np.array([[c, s], [-s, c]]) @ noise.step_covariance(a0, r0) @ np.array([[c, -s], [s, c]])   # step frame
+    assert abs(q[0, 1]) < 1e-12 * q[0, 0]
+    assert q[0, 0] == pytest.approx((r0 * noise.along_rel_std) ** 2, rel=1e-12)
+    assert q[1, 1] == pytest.approx((r0 * noise.cross_rel_std) ** 2, rel=1e-12)
+    zs = [_z(along, r0 * noise.mean_step_scale), _z(cross, 0.0),
+          _z_var(along, along, q[0, 0]), _z_var(cross, cross, q[1, 1]), _z_var(along, cross, 0.0)]
+    assert max(abs(z) for z in zs) < 4.5, zs
+    # the first-order model fails the same test: its mean step (the commanded one) and
+    # its along-track variance (r sigma_rel)^2, already at 10 deg
+    assert abs(_z(along, r0)) > 6.0 and abs(_z_var(along, along, (r0 * noise.step_rel_std) ** 2)) > 6.0
+
+
+def test_the_moments_reduce_to_the_first_order_model_and_have_no_cancellation():
+    """At b = 0 the exact model is the first-order one (the paper's unscaled rule's zero
+    noise among them); for small b its stds approach r sigma_rel and r b/sqrt(3) at
+    O(b^2), and the series below 0.25 rad meets the closed forms there."""
+    flat = M.MotionNoise(0.01, 0.0)
+    assert flat.mean_step_scale == 1.0 and flat.cross_rel_std == 0.0 and flat.along_rel_std == flat.step_rel_std
+    assert np.array_equal(M.MotionNoise(0.0, 0.0).step_covariance(0.3, 1.0), np.zeros((2, 2)))
+    for b in (1e-7, 1e-4, 1e-2):
+        mn = M.MotionNoise(0.0, b)
+        assert mn.cross_rel_std == pytest.approx(b / math.sqrt(3.0) * math.sqrt(1.0 - b * b / 5.0), rel=1e-9)
+        assert mn.along_rel_std == pytest.approx(b * b / math.sqrt(45.0), rel=1e-3)    # Var cos e = b^4/45 + O(b^6)
+        assert 1.0 - mn.mean_step_scale == pytest.approx(b * b / 6.0, rel=1e-3)
+    lo, hi = M.uniform_heading_moments(0.25 * (1 - 1e-12)), M.uniform_heading_moments(0.25)
+    assert np.allclose(lo, hi, rtol=1e-10, atol=0)
 
 
 def test_motion_noise_rejects_bad_bounds():
