@@ -27,10 +27,10 @@ FRAMES = ("world", "body")
 #: BEARING_STD_MAX (45 deg; 77.94 deg exactly)
 MAX_BEARING_BOUND_DEG = math.floor(10.0 * math.degrees(BEARING_STD_MAX) * math.sqrt(3.0)) / 10.0
 #: deg: the widest heading error bound a mission may have: the odometry factor and the
-#: planners' step covariance are the first-order model of a bounded-uniform heading error
-#: (zero-mean, the commanded step), while its true mean step is r sin(b)/b; past this bound
-#: the estimate is measurably biased and overconfident (docs/estimator.md)
-MAX_HEADING_BOUND_DEG = 10.0
+#: planners' step covariance hold the exact first two moments of a bounded-uniform heading
+#: error (MotionNoise: mean step r sin(b)/b); measured consistent up to 45 deg on two seeds
+#: (docs/estimator.md), this keeps a margin below it
+MAX_HEADING_BOUND_DEG = 30.0
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ class MissionModel:
                               f"deg (a bearing std of at most 45 deg), got {self.bearing_bound_deg!r}")
         if self.heading_bound_deg > MAX_HEADING_BOUND_DEG:
             raise ConfigError(f"{where}: heading_bound_deg must be in [0, {MAX_HEADING_BOUND_DEG:g}] deg "
-                              "(the odometry model's first-order heading error is consistent up to there), "
+                              "(the odometry model's heading error is measured consistent up to there), "
                               f"got {self.heading_bound_deg!r}")
         for name, allowed in (("sensor_frame", FRAMES), ("bearing_noise", BEARING_NOISE_KINDS)):
             v = getattr(self, name)

@@ -53,7 +53,7 @@ MAX_STEPS = 2**31 - 1
 NUMERIC_KEYS: dict[str, tuple[float, bool, float, bool, str]] = {
     "step": (STEP_RANGE_M[0], True, STEP_RANGE_M[1], True, "m"),
     "step_rel_bound": (0.0, True, 1.0, True, ""),
-    "heading_bound_deg": (0.0, True, MAX_HEADING_BOUND_DEG, True, "deg"),   # the first-order odometry model's
+    "heading_bound_deg": (0.0, True, MAX_HEADING_BOUND_DEG, True, "deg"),   # the odometry model's, measured
     "bearing_bound_deg": (0.0, False, MAX_BEARING_BOUND_DEG, True, "deg"),   # a std of at most 45 deg
     "bearing_dof": (2.0, False, MAX_BEARING_DOF, True, ""),
     "outlier_rate": (0.0, True, 1.0, False, ""),

@@ -69,7 +69,7 @@ def default_params(scenario: Scenario, vehicle: int) -> list[Param]:
         Param("SR0_EXTRA1", 10, _INT16, 0, 50, "Hz, ATTITUDE"),
         Param("SIM_STEP_ERR", scenario.step_rel_bound, _REAL32, 0.0, 1.0, "relative step-length error bound"),
         Param("SIM_HDG_ERR", scenario.heading_bound_deg, _REAL32, 0.0, MAX_HEADING_BOUND_DEG,
-              "deg, heading error bound (the first-order odometry model's widest)"),
+              "deg, heading error bound (the odometry model's widest)"),
         Param("SIM_BRG_ERR", scenario.bearing_bound_deg, _REAL32, 0.0, MAX_BEARING_BOUND_DEG, "deg, bearing error bound"),
         Param("SIM_BRG_DIST", BEARING_NOISE_KINDS.index(scenario.bearing_noise), _INT8, 0, len(BEARING_NOISE_KINDS) - 1,
               "bearing error: " + ", ".join(f"{i} {k}" for i, k in enumerate(BEARING_NOISE_KINDS))

@@ -35,7 +35,7 @@ TOML keys (all optional, defaults = paper-2016)::
 
 The numeric keys' ranges are ``robustloc.scenario_files.NUMERIC_KEYS`` (step in [0.001,
 10000] m as the service's step setting, step_rel_bound in [0, 1], heading_bound_deg in
-[0, 10] (the widest the first-order odometry model is consistent with), bearing_bound_deg in
+[0, 30] (the odometry model measured consistent to 45, with a margin), bearing_bound_deg in
 (0, 77.9] (a std of at most 45 deg), bearing_dof in (2, 1e6], outlier_rate in [0, 1),
 model_sigma in [0, 1e7] m, start_heading_deg in [-360, 360], compass_bias_deg in [-180, 180]);
 source and starts are within

@@ -414,7 +414,7 @@ def test_a_scenario_built_in_code_names_the_key_too():
         load_scenario("paper-2016").with_(bearing_bound_deg=0)
 
 
-def test_a_heading_bound_past_the_first_order_models_is_refused_wherever_it_is_set(tmp_path):
+def test_a_heading_bound_past_the_odometry_models_is_refused_wherever_it_is_set(tmp_path):
     from robustloc.graphs.mission import MAX_HEADING_BOUND_DEG, MissionModel
     from robustloc.sim.params import default_params
 
@@ -422,7 +422,7 @@ def test_a_heading_bound_past_the_first_order_models_is_refused_wherever_it_is_s
     assert paper.with_(heading_bound_deg=MAX_HEADING_BOUND_DEG).heading_bound_deg == MAX_HEADING_BOUND_DEG
     wide = MAX_HEADING_BOUND_DEG + 0.1
     bound = rf"heading_bound_deg must be in \[0, {MAX_HEADING_BOUND_DEG:g}\] deg"
-    with pytest.raises(ConfigError, match=rf"mission 'm': {bound} \(the odometry model's first-order heading error"):
+    with pytest.raises(ConfigError, match=rf"mission 'm': {bound} \(the odometry model's heading error is measured"):
         MissionModel(name="m", heading_bound_deg=wide)
     with pytest.raises(ConfigError, match=r"scenario 'paper-2016': heading_bound_deg must be in"):
         paper.with_(heading_bound_deg=wide)
@@ -442,10 +442,10 @@ def test_only_a_journals_recorded_mission_read_for_a_replay_keeps_a_heading_boun
     holds; the default refuses it as any mission."""
     from robustloc.graphs.mission import MAX_HEADING_BOUND_DEG, MissionModel
 
-    wide = {"heading_bound_deg": 15, "bearing_bound_deg": 5.0}
+    wide = {"heading_bound_deg": MAX_HEADING_BOUND_DEG + 5, "bearing_bound_deg": 5.0}
     kept = MissionModel.from_mapping(wide, "m", heading_limit=False)
-    assert kept.heading_bound_deg == 15.0 and kept.beyond_heading_limit and kept.bearing_bound_deg == 5.0
-    assert kept.motion_noise.heading_bound == pytest.approx(math.radians(15.0))
+    assert kept.heading_bound_deg == MAX_HEADING_BOUND_DEG + 5 and kept.beyond_heading_limit and kept.bearing_bound_deg == 5.0
+    assert kept.motion_noise.heading_bound == pytest.approx(math.radians(MAX_HEADING_BOUND_DEG + 5))
     assert not MissionModel.from_mapping({"heading_bound_deg": MAX_HEADING_BOUND_DEG}, "m").beyond_heading_limit
     with pytest.raises(ConfigError, match="heading_bound_deg must be in"):
         MissionModel.from_mapping(wide, "m")
@@ -455,36 +455,40 @@ def test_only_a_journals_recorded_mission_read_for_a_replay_keeps_a_heading_boun
             MissionModel.from_mapping(bad, "m", heading_limit=False)
 
 
-#: the heading-bound test's runs at the limit and at 2.5 x it, and its levels: chi-square
+#: the heading-bound test's runs at the limit (each model), and its levels: chi-square
 #: p-values of the NEES sum (robustloc.sim.stats.nees_test) below which the runs are called
 #: overconfident / underconfident (docs/testing.md: the false-alarm rates they give)
-HEADING_RUNS_AT, HEADING_RUNS_PAST = 20, 60
+HEADING_RUNS = 20
 HEADING_P_OVER, HEADING_P_UNDER = 1e-3, 1e-4
 
 
+def _first_order_motion(monkeypatch) -> None:
+    """MotionNoise as it was: the commanded step as the mean, stds r sigma_rel and r b/sqrt(3)."""
+    from robustloc.graphs.models import MotionNoise
+    monkeypatch.setattr(MotionNoise, "mean_step_scale", property(lambda self: 1.0))
+    monkeypatch.setattr(MotionNoise, "along_rel_std", property(lambda self: self.step_rel_std))
+    monkeypatch.setattr(MotionNoise, "cross_rel_std", property(lambda self: self.heading_std))
+
+
 @pytest.mark.slow
-def test_the_first_order_odometry_model_is_consistent_at_the_heading_bound_limit_and_not_past_it(tmp_path, monkeypatch):
+def test_the_odometry_model_is_consistent_at_the_heading_bound_limit_and_the_first_order_one_is_not(
+        tmp_path, monkeypatch):
     """The measurement behind MAX_HEADING_BOUND_DEG (docs/estimator.md): identification-d's
     final NEES over 20 runs at the limit is neither overconfident (p_over of the chi-square
-    sum >= 1e-3) nor underconfident (p_under >= 1e-4); at 2.5 x the limit (the refusal lifted
-    here only) 60 runs are overconfident (p_over < 1e-3). Over 600 runs a side, drawn into
-    sets of these sizes, a random stream fails the first in 3e-4 of the sets and the second
-    in 5e-5 (docs/testing.md), where the 5 % two-sided verdict failed one in ten."""
+    sum >= 1e-3) nor underconfident (p_under >= 1e-4); the first-order model of the motion
+    (the commanded step as the mean, MotionNoise patched here only) on the same 20 runs is
+    overconfident (p_over < 1e-3). docs/testing.md gives the rates at which a random stream
+    fails each."""
     import robustloc.graphs.mission as mission
-    from robustloc import scenario_files
 
-    paper = load_scenario("paper-2016")
-    limit = mission.MAX_HEADING_BOUND_DEG
-    at = compare(paper.with_(name="at", heading_bound_deg=limit), runs=HEADING_RUNS_AT, strategies="identification-d",
-                 figures=False, out=tmp_path / "at")
-    test = at.summary["strategies"]["identification-d"]["nees_test"]
-    assert test["n"] == HEADING_RUNS_AT and test["p_over"] >= HEADING_P_OVER and test["p_under"] >= HEADING_P_UNDER, test
-    monkeypatch.setattr(mission, "MAX_HEADING_BOUND_DEG", 180.0)
-    monkeypatch.setitem(scenario_files.NUMERIC_KEYS, "heading_bound_deg", (0.0, True, 180.0, True, "deg"))
-    past = compare(paper.with_(name="past", heading_bound_deg=2.5 * limit), runs=HEADING_RUNS_PAST,
-                   strategies="identification-d", figures=False, out=tmp_path / "past")
-    test = past.summary["strategies"]["identification-d"]["nees_test"]
-    assert test["n"] == HEADING_RUNS_PAST and test["p_over"] < HEADING_P_OVER, test
+    at = load_scenario("paper-2016").with_(name="at", heading_bound_deg=mission.MAX_HEADING_BOUND_DEG)
+    exact = compare(at, runs=HEADING_RUNS, strategies="identification-d", figures=False, out=tmp_path / "exact")
+    test = exact.summary["strategies"]["identification-d"]["nees_test"]
+    assert test["n"] == HEADING_RUNS and test["p_over"] >= HEADING_P_OVER and test["p_under"] >= HEADING_P_UNDER, test
+    _first_order_motion(monkeypatch)
+    first = compare(at, runs=HEADING_RUNS, strategies="identification-d", figures=False, out=tmp_path / "first")
+    test = first.summary["strategies"]["identification-d"]["nees_test"]
+    assert test["n"] == HEADING_RUNS and test["p_over"] < HEADING_P_OVER, test
 
 
 @pytest.mark.parametrize("flags, message", [

@@ -23,6 +23,7 @@ import pytest
 from conftest import free_port, wait_service_reachable
 
 from robustloc.errors import ConfigError, InputError
+from robustloc.graphs.mission import MAX_HEADING_BOUND_DEG
 from robustloc.scenario_files import load_mission
 from robustloc.service.config import ServiceConfig
 from robustloc.service.core import ServiceCore
@@ -326,22 +327,23 @@ def _with_heading_bound(demo_run: Path, to: Path, bound: float) -> Path:
 
 def test_a_journal_past_the_heading_limit_replays_and_exports_as_it_ran_with_a_warning_and_never_resumes(
         demo_run, tmp_path):
-    """A journal recorded with heading_bound_deg 15 (past the 10 deg limit): replay and export
-    rebuild the graph it ran with (not one clamped to the limit) and say on one line that its
-    estimates are biased; serve on it is refused, one line, nothing written."""
-    wide = _with_heading_bound(demo_run, tmp_path / "wide", 15.0)
-    at_limit = _with_heading_bound(demo_run, tmp_path / "limit", 10.0)
+    """A journal recorded with a heading_bound_deg 5 deg past MAX_HEADING_BOUND_DEG: replay and
+    export rebuild the graph it ran with (not one clamped to the limit) and say on one line that
+    its estimates are biased; serve on it is refused, one line, nothing written."""
+    limit, past = MAX_HEADING_BOUND_DEG, MAX_HEADING_BOUND_DEG + 5
+    wide = _with_heading_bound(demo_run, tmp_path / "wide", past)
+    at_limit = _with_heading_bound(demo_run, tmp_path / "limit", limit)
     replays = {}
     for name, journal in (("wide", wide), ("limit", at_limit)):
         replays[name] = robustloc("replay", str(journal), "--json", cwd=tmp_path)
         assert replays[name].returncode == 0, replays[name].stderr
     assert replays["limit"].stderr == ""
     warning, = replays["wide"].stderr.splitlines()
-    assert warning == (f"robustloc replay: warning: the journal {wide} records heading_bound_deg 15, past the 10 deg "
+    assert warning == (f"robustloc replay: warning: the journal {wide} records heading_bound_deg {past:g}, past the {limit:g} deg "
                        "the odometry model holds: its estimates are biased and overconfident (docs/estimator.md)")
     last = {name: json.loads(done.stdout.splitlines()[-1]) for name, done in replays.items()}
     assert last["wide"]["update"] == last["limit"]["update"] >= 25
-    assert last["wide"]["source"] != last["limit"]["source"]   # the 15 deg odometry model, as the run had it
+    assert last["wide"]["source"] != last["limit"]["source"]   # the wider odometry model, as the run had it
     exported = robustloc("export", str(wide), "--format", "csv", "--out", str(tmp_path / "w.csv"), cwd=tmp_path)
     assert exported.returncode == 0 and exported.stderr.splitlines() == [warning.replace("replay", "export", 1)]
     assert len((tmp_path / "w.csv").read_text().splitlines()) == last["wide"]["update"] + 1
@@ -352,13 +354,13 @@ def test_a_journal_past_the_heading_limit_replays_and_exports_as_it_ran_with_a_w
                        cwd=tmp_path)
     err = served.stderr.strip().splitlines()
     assert served.returncode == 1 and len(err) == 1 and "Traceback" not in served.stderr, served.stderr
-    assert err[0].startswith(f"robustloc serve: error: journal {wide} records heading_bound_deg 15, past the 10 deg")
+    assert err[0].startswith(f"robustloc serve: error: journal {wide} records heading_bound_deg {past:g}, past the {limit:g} deg")
     assert "replay and export still read it" in err[0] and "new --journal" in err[0], err
     with sqlite3.connect(wide) as db:
         assert db.execute("SELECT COUNT(*) FROM events").fetchone()[0] == before
     with Journal(wide) as j:   # in process: the same refusal, whatever the asked config says
         events = list(j.events())
-    with pytest.raises(ConfigError, match="records heading_bound_deg 15"):
+    with pytest.raises(ConfigError, match=f"records heading_bound_deg {past:g}"):
         journaled_estimator_config(events, ServiceConfig(journal=str(wide)))
     assert journaled_estimator_config(events, ServiceConfig(journal=str(wide)),
-                                      read_only=True).mission().heading_bound_deg == 15.0
+                                      read_only=True).mission().heading_bound_deg == past
