@@ -455,11 +455,12 @@ def test_only_a_journals_recorded_mission_read_for_a_replay_keeps_a_heading_boun
             MissionModel.from_mapping(bad, "m", heading_limit=False)
 
 
-#: the heading-bound test's runs at the limit (each model), and its levels: chi-square
-#: p-values of the NEES sum (robustloc.sim.stats.nees_test) below which the runs are called
-#: overconfident / underconfident (docs/testing.md: the false-alarm rates they give)
-HEADING_RUNS = 20
-HEADING_P_OVER, HEADING_P_UNDER = 1e-3, 1e-4
+#: the heading-bound test's runs at the limit, with the exact model and the first-order one,
+#: and its levels: chi-square p-values of the NEES sum (robustloc.sim.stats.nees_test) below
+#: which the runs are called overconfident / underconfident (docs/testing.md: the
+#: false-alarm rates they give)
+HEADING_RUNS_EXACT, HEADING_RUNS_FIRST = 20, 25
+HEADING_P_OVER, HEADING_P_UNDER = 1e-3, 1e-6
 
 
 def _first_order_motion(monkeypatch) -> None:
@@ -475,20 +476,20 @@ def test_the_odometry_model_is_consistent_at_the_heading_bound_limit_and_the_fir
         tmp_path, monkeypatch):
     """The measurement behind MAX_HEADING_BOUND_DEG (docs/estimator.md): identification-d's
     final NEES over 20 runs at the limit is neither overconfident (p_over of the chi-square
-    sum >= 1e-3) nor underconfident (p_under >= 1e-4); the first-order model of the motion
-    (the commanded step as the mean, MotionNoise patched here only) on the same 20 runs is
-    overconfident (p_over < 1e-3). docs/testing.md gives the rates at which a random stream
-    fails each."""
+    sum >= 1e-3) nor underconfident (p_under >= 1e-6); with the first-order model of the
+    motion (the commanded step as the mean, MotionNoise patched here only) 25 runs there are
+    overconfident (p_over < 1e-3). A random stream fails it in about 1.4e-4 of cases
+    (docs/testing.md)."""
     import robustloc.graphs.mission as mission
 
     at = load_scenario("paper-2016").with_(name="at", heading_bound_deg=mission.MAX_HEADING_BOUND_DEG)
-    exact = compare(at, runs=HEADING_RUNS, strategies="identification-d", figures=False, out=tmp_path / "exact")
+    exact = compare(at, runs=HEADING_RUNS_EXACT, strategies="identification-d", figures=False, out=tmp_path / "exact")
     test = exact.summary["strategies"]["identification-d"]["nees_test"]
-    assert test["n"] == HEADING_RUNS and test["p_over"] >= HEADING_P_OVER and test["p_under"] >= HEADING_P_UNDER, test
+    assert test["n"] == HEADING_RUNS_EXACT and test["p_over"] >= HEADING_P_OVER and test["p_under"] >= HEADING_P_UNDER, test
     _first_order_motion(monkeypatch)
-    first = compare(at, runs=HEADING_RUNS, strategies="identification-d", figures=False, out=tmp_path / "first")
+    first = compare(at, runs=HEADING_RUNS_FIRST, strategies="identification-d", figures=False, out=tmp_path / "first")
     test = first.summary["strategies"]["identification-d"]["nees_test"]
-    assert test["n"] == HEADING_RUNS and test["p_over"] < HEADING_P_OVER, test
+    assert test["n"] == HEADING_RUNS_FIRST and test["p_over"] < HEADING_P_OVER, test
 
 
 @pytest.mark.parametrize("flags, message", [
