@@ -96,15 +96,19 @@ class MavutilTransport:
             if msg is None:
                 continue
             batch = [msg]
-            # the rest of what was read with it (its datagram): parsed now, handed over together
+            # the rest of what was read with it (its datagram, in the parser's buffer): parsed
+            # now, handed over together. Not through recv_match, which reads the socket again: a
+            # stream of datagrams of several frames then grew one batch for as long as it lasted,
+            # and the rover got none of it (Rover reads what its port holds when its loop looks)
             while self.conn.mav.buf_len() > 0:
                 try:
-                    more = self.conn.recv_match(blocking=False)
-                except (OSError, ValueError) as exc:
+                    more = self.conn.mav.parse_char(b"")
+                except ValueError as exc:
                     logger.debug("%s: receive error %s", self.device, exc)
                     break
                 if more is None:
                     break
+                self.conn.post_message(more)   # as mavutil's recv_msg does with each
                 batch.append(more)
             batch = [m for m in batch if m.get_type() != "BAD_DATA"]
             if batch:

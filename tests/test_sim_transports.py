@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import queue
 import socket
+import threading
 
 from conftest import free_port
 from pymavlink.dialects.v20 import ardupilotmega as M
@@ -40,4 +41,40 @@ def test_a_datagrams_messages_are_handed_over_together_and_the_next_datagrams_ap
         assert [m.param2 for m in seen] == [0, 15]   # in their order either way
         out.close()
     finally:
+        t.close()
+
+
+def test_datagrams_queued_behind_a_batch_are_handed_over_one_datagram_each():
+    """Datagrams that wait in the socket while the reader hands a batch over are not folded
+    into the next one: reading the socket again for "the rest" made one batch of a whole
+    stream of several-frame datagrams, handed to the rover only once the stream stopped."""
+    port = free_port("udp")
+    got: queue.Queue = queue.Queue()
+    first, release = threading.Event(), threading.Event()
+
+    def deliver(batch: list) -> None:
+        got.put(batch)
+        if not first.is_set():   # the first batch: the reader waits here while more arrive
+            first.set()
+            assert release.wait(30)
+
+    t = MavutilTransport(f"udpin:127.0.0.1:{port}", 1, deliver)
+    out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        hb = M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)
+        out.sendto(_frames(hb), ("127.0.0.1", port))
+        assert first.wait(10)
+        pairs = 40
+        for i in range(pairs):   # each datagram two frames (its seconds in custom_mode)
+            out.sendto(_frames(M.MAVLink_heartbeat_message(6, 8, 0, 2 * i, 4, 3),
+                               M.MAVLink_heartbeat_message(6, 8, 0, 2 * i + 1, 4, 3)), ("127.0.0.1", port))
+        release.set()
+        got.get(timeout=10)   # the first
+        batches: list = []
+        while sum(map(len, batches)) < 2 * pairs:
+            batches.append(got.get(timeout=10))
+        assert [[m.custom_mode for m in b] for b in batches] == [[2 * i, 2 * i + 1] for i in range(pairs)]
+    finally:
+        release.set()
+        out.close()
         t.close()
