@@ -28,6 +28,9 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+#: s restore waits for the reader to end (it may be inside logging, behind another thread's
+#: write); past it the reader ends on its own and closes its end then
+READER_JOIN = 5.0
 
 
 def _ignore(_signum: int, _frame: Any) -> None:
@@ -47,26 +50,24 @@ class _Watch:
         self.thread.start()
 
     def _read(self) -> None:
-        while True:
-            try:
-                got = os.read(self.read_fd, 64)
-            except OSError:   # closed by restore
-                return
-            if not got:   # the write end closed: restored
-                return
-            for signum in got:
-                if signum in STOP_SIGNALS:
-                    if self.note:
-                        log.info("signal %d: stopping", signum)
-                    self.stop.set()
+        """Until the write end closes (:meth:`restore`); the read end is this thread's to
+        close: closed under it, its number could be another file's by its next read."""
+        try:
+            while got := os.read(self.read_fd, 64):
+                for signum in got:
+                    if signum in STOP_SIGNALS:
+                        if self.note:
+                            log.info("signal %d: stopping", signum)
+                        self.stop.set()
+        finally:
+            os.close(self.read_fd)
 
     def restore(self) -> None:
         for s, handler in self.handlers.items():
             signal.signal(s, handler)
         signal.set_wakeup_fd(self.previous_fd)
-        os.close(self.write_fd)   # the reader reads the end of the pipe and returns
-        self.thread.join(timeout=5.0)
-        os.close(self.read_fd)
+        os.close(self.write_fd)   # the reader reads the end of the pipe, closes its end and returns
+        self.thread.join(timeout=READER_JOIN)
 
 
 def stop_on_signals(stop: threading.Event, note: bool = False) -> dict[str, Any]:

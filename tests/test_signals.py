@@ -72,3 +72,46 @@ def test_a_signal_another_thread_takes_while_the_main_thread_waits_without_timeo
     except subprocess.TimeoutExpired:
         pytest.fail(f"SIG{name} taken by another thread did not wake the main thread's wait")
     assert done.returncode == 0 and done.stdout.strip() == "stopped", done.stderr
+
+
+REUSED_FD = r"""
+import logging, os, signal, threading
+from robustloc import signals
+from robustloc.signals import restore_signals, stop_on_signals
+signals.READER_JOIN = 0.2   # (main waited its 5 s here, then closed the reader's end under it)
+entered, gate = threading.Event(), threading.Event()
+
+
+class Stuck(logging.Handler):   # another thread's write to a full stderr holds the reader here
+    def emit(self, record):
+        entered.set()
+        gate.wait(30)
+
+
+logging.getLogger("robustloc.signals").addHandler(Stuck())
+logging.getLogger("robustloc.signals").setLevel(logging.INFO)
+stop = threading.Event()
+previous = stop_on_signals(stop, note=True)
+watch = previous["watch"]
+signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)
+assert entered.wait(30), "the reader never logged the signal"
+restore_signals(previous)   # the reader still inside logging
+r, w = os.pipe()            # the lowest free numbers: the reader's end, were it closed
+os.write(w, b"not yours")
+os.set_blocking(r, False)
+gate.set()
+watch.thread.join(30)
+assert not watch.thread.is_alive(), "the reader did not end"
+assert stop.is_set()
+try:
+    got = os.read(r, 64)
+except BlockingIOError:
+    got = b""
+assert got == b"not yours", "the reader took another file's bytes"
+print("stopped", flush=True)
+"""
+
+
+def test_a_reader_restore_left_inside_logging_never_reads_a_file_that_took_its_number():
+    done = subprocess.run([sys.executable, "-c", REUSED_FD], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and done.stdout.strip() == "stopped", done.stderr
