@@ -407,4 +407,7 @@ def _run_demo(args: argparse.Namespace) -> int:
                 pass
             finally:
                 restore_signals(previous)
+                if previous:   # (the main thread's) the demo unwinds now, its recording not yet
+                    # finished: a SIGTERM is ignored from here, as after sigterm_as_ctrl_c's first
+                    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     return 0 if result.completed else 1

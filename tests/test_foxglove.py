@@ -627,6 +627,49 @@ def test_demo_stopped_by_a_signal_leaves_a_complete_recording(tmp_path, sig, whe
     assert {fx.SCENE, fx.METRICS, fx.RAW["estimate"]} <= topics, topics
 
 
+SECOND_SIGTERM = r"""
+import os, signal, sys
+from robustloc import cli
+from robustloc.service import foxglove
+close = foxglove.FoxgloveView.close
+
+
+def closing(view, *args, **kwargs):   # a supervisor's second SIGTERM, as the demo unwinds
+    if not getattr(foxglove, "_signalled", False):
+        foxglove._signalled = True
+        os.kill(os.getpid(), signal.SIGTERM)
+    return close(view, *args, **kwargs)
+
+
+foxglove.FoxgloveView.close = closing
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def test_a_second_sigterm_while_the_demo_unwinds_from_its_live_view_leaves_a_complete_recording(tmp_path):
+    """The demo's live view stopped by SIGTERM, and another SIGTERM while the view closes
+    (``sigterm_as_ctrl_c``: a second one is ignored while it unwinds): exit 0, FILE a whole
+    MCAP. The view's wait took the first from the wakeup pipe (robustloc.signals) and put
+    back the handler that turns the next into a KeyboardInterrupt, which cut the close."""
+    record, out = tmp_path / "demo.mcap", tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-c", SECOND_SIGTERM, "demo", "--quiet", "--steps", "2", "--out", str(out),
+                             "--foxglove-record", str(record), "--foxglove", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = Lines(proc.stdout)
+        assert lines.wait_for("the live view stays on", 120), lines.lines
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 0, (code, lines.lines)
+    assert not any("Traceback" in line for line in lines.lines), lines.lines
+    with record.open("rb") as fh:
+        assert make_reader(fh).get_summary() is not None
+    assert record.read_bytes().endswith(b"\x89MCAP0\r\n")   # the closing magic: the file was finished
+
+
 def test_serve_and_sim_stop_on_sigterm_as_on_ctrl_c(tmp_path):
     """``robustloc serve --foxglove-record FILE`` and ``robustloc sim`` stopped by SIGTERM:
     exit 0 after their orderly stop, and serve's recording is a whole MCAP."""
