@@ -247,9 +247,13 @@ def test_a_frame_split_over_two_datagrams_is_joined_and_a_truncated_one_loses_no
             assert gcs.recv_match("SYSTEM_TIME", timeout=5.0) is not None, router.stats
             hb = gcs.recv_match("HEARTBEAT", timeout=5.0)
             assert hb is not None and hb.custom_mode == 0, router.stats
-            stats = router.stats
-            assert (stats["from_endpoint"], stats["truncated"], stats["bad_crc"], stats["garbage"]) == (3, 1, 0, 0), \
-                stats
+
+            def counts() -> tuple[int, ...]:
+                stats = router.stats
+                return stats["from_endpoint"], stats["truncated"], stats["bad_crc"], stats["garbage"]
+
+            # a frame is counted once its put returned: the station may have it first
+            assert wait_until(lambda: counts() == (3, 1, 0, 0), 10), router.stats
     finally:
         vehicle.close()
 
