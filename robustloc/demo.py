@@ -403,8 +403,6 @@ def _run_demo(args: argparse.Namespace) -> int:
             try:
                 print(f"robustloc demo: the live view stays on {view.url}; Ctrl-C to stop", flush=True)
                 stop.wait()
-            except KeyboardInterrupt:   # a Ctrl-C before the handlers were in place
-                pass
             finally:
                 restore_signals(previous)
                 if previous:   # (the main thread's) the demo unwinds now, its recording not yet

@@ -63,11 +63,13 @@ class _Watch:
             os.close(self.read_fd)
 
     def restore(self) -> None:
-        for s, handler in self.handlers.items():
-            signal.signal(s, handler)
+        # the handlers last: until then a signal meets the no-op handler (the tool is stopping
+        # already) rather than a KeyboardInterrupt in the middle of putting things back
         signal.set_wakeup_fd(self.previous_fd)
         os.close(self.write_fd)   # the reader reads the end of the pipe, closes its end and returns
         self.thread.join(timeout=READER_JOIN)
+        for s, handler in self.handlers.items():
+            signal.signal(s, handler)
 
 
 def stop_on_signals(stop: threading.Event, note: bool = False) -> dict[str, Any]:
