@@ -148,9 +148,10 @@ def test_a_takeover_and_its_hand_back_are_each_one_line_on_serves_stderr(tmp_pat
 
         hand_back()
         # a second ground station joins on the vehicle's Zenoh command key and sets HOLD: the
-        # service pauses the vehicle on the command itself or, when the vehicle's heartbeat in
-        # HOLD reaches it first (the station's frame and the vehicle's answer come to the
-        # service on different Zenoh connections, in no set order), on that; one line either way
+        # service pauses the vehicle on the command itself or, when the vehicle's answer reaches
+        # it first (its COMMAND_ACK to system 255, or its heartbeat in HOLD: the station's frame
+        # and the vehicle's answer come to the service on different Zenoh connections, in no
+        # set order), on that; one line whichever
         lines = len(err.lines)
         with MavlinkLink(s, 1, side="gcs", source_system=255, source_component=190) as station:
             assert station.wait_for_peer(20)
@@ -161,6 +162,7 @@ def test_a_takeover_and_its_hand_back_are_each_one_line_on_serves_stderr(tmp_pat
             assert wait_until(lambda: _vehicle(s).get("control") == "paused-by-operator", 10), _vehicle(s)
         said = [x for x in err.lines[lines:] if "paused by its operator" in x]
         assert len(said) == 1 and ("system 255 sent it COMMAND_LONG MAV_CMD_DO_SET_MODE (176)" in said[0]
+                                   or "system 255 commanded it (MAV_CMD_DO_SET_MODE (176), accepted)" in said[0]
                                    or "left GUIDED/armed (mode 4, armed True)" in said[0]), said
         hand_back()
 
