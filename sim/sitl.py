@@ -108,15 +108,11 @@ class SitlVehicle:
         """Frames (needs ``config.camera``): the reading the picture shows and the encoded bytes."""
         self.rover.camera_sinks.append(sink)
 
-    def deliver(self, msg: Any, link: int | None = None) -> None:
-        """Queue a received message for the rover (any thread); ``link``: the index in
-        ``rover.transports`` of the link it came on (its answers go back there, as
-        ArduPilot answers on the asking channel), None: not known (answers on every link)."""
-        self.deliver_all([msg], link)
-
-    def deliver_all(self, msgs: list[Any], link: int | None = None) -> None:
-        """Queue messages read together (a datagram's) for the rover, handled in one pass with
-        no output of the rover's loop between them."""
+    def deliver(self, msgs: list[Any], link: int | None = None) -> None:
+        """Queue messages received together (a datagram's) for the rover (any thread), handled
+        in one pass with no output of the rover's loop between them; ``link``: the index in
+        ``rover.transports`` of the link they came on (answers go back there, as ArduPilot
+        answers on the asking channel), None: not known (answers on every link)."""
         self._inbox.put((msgs, link))
 
     def state(self) -> RoverState:
@@ -179,7 +175,7 @@ class SitlVehicle:
     def _deliver_from(self, link: int) -> Callable[[Any], None]:
         """The inbox of the transport that will be ``rover.transports[link]`` (the loop, which
         reads it, starts once every transport is in place)."""
-        return lambda msgs: self.deliver_all(msgs, link)
+        return lambda msgs: self.deliver(msgs, link)
 
     def _put_bearing(self, publisher: Any, payload: bytes) -> None:
         if self.bearing_keys is None:
